@@ -1,0 +1,76 @@
+"""Census transform of an image: hard, and a soft differentiable version (for the stereo loss).
+
+For a window of size ``w`` (odd) around each pixel, every neighbour offset ``k`` (the centre
+excluded, row-major order) gives one channel of the descriptor:
+
+    d_k(q)    = I(q + k) - I(q)
+    hard_k(q) = sign(d_k(q))                    in {-1, 0, +1}
+    soft_k(q) = d_k(q) / sqrt(d_k(q)^2 + beta^2)  (tends to sign(d) as beta -> 0)
+
+Neighbours outside the image give d = 0 (so hard = soft = 0 there).
+Output: (w*w - 1, H, W) float64.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["census_offsets", "census_transform", "soft_census_transform", "soft_census_vjp"]
+
+
+def census_offsets(window: int) -> list[tuple[int, int]]:
+    """(dy, dx) offsets of the descriptor's channels, row-major, centre excluded."""
+    if window < 3 or window % 2 != 1:
+        raise ValueError(f"census window must be an odd integer >= 3, got {window}")
+    r = window // 2
+    return [(dy, dx) for dy in range(-r, r + 1) for dx in range(-r, r + 1) if (dy, dx) != (0, 0)]
+
+
+def _differences(image: np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray]:
+    img = np.asarray(image, dtype=np.float64)
+    if img.ndim != 2:
+        raise ValueError(f"image must have shape (H, W), got {img.shape}")
+    h, w = img.shape
+    r = window // 2
+    padded = np.pad(img, r, mode="constant")
+    valid = np.pad(np.ones_like(img), r, mode="constant")
+    offs = census_offsets(window)
+    d = np.empty((len(offs), h, w))
+    mask = np.empty((len(offs), h, w))
+    for k, (dy, dx) in enumerate(offs):
+        m = valid[r + dy:r + dy + h, r + dx:r + dx + w]
+        d[k] = (padded[r + dy:r + dy + h, r + dx:r + dx + w] - img) * m
+        mask[k] = m
+    return d, mask
+
+
+def census_transform(image: np.ndarray, window: int = 7) -> np.ndarray:
+    """Hard census descriptor sign(I(q + k) - I(q)), (w*w - 1, H, W)."""
+    d, _ = _differences(image, window)
+    return np.sign(d)
+
+
+def soft_census_transform(image: np.ndarray, window: int = 7, beta: float = 0.1) -> np.ndarray:
+    """Soft census descriptor d / sqrt(d^2 + beta^2), (w*w - 1, H, W)."""
+    if not beta > 0:
+        raise ValueError(f"beta must be > 0, got {beta}")
+    d, _ = _differences(image, window)
+    return d / np.sqrt(d * d + beta * beta)
+
+
+def soft_census_vjp(image: np.ndarray, grad_out: np.ndarray, window: int = 7, beta: float = 0.1) -> np.ndarray:
+    """Gradient with respect to the image of ``sum(grad_out * soft_census_transform(image))``."""
+    d, mask = _differences(image, window)
+    g = np.asarray(grad_out, dtype=np.float64)
+    if g.shape != d.shape:
+        raise ValueError(f"grad_out must have shape {d.shape}, got {g.shape}")
+    dsoft = beta * beta / (d * d + beta * beta) ** 1.5 * g * mask  # d soft / d d, times upstream
+    h, w = d.shape[1:]
+    r = window // 2
+    out = np.zeros((h + 2 * r, w + 2 * r))
+    centre = np.zeros((h, w))
+    for k, (dy, dx) in enumerate(census_offsets(window)):
+        out[r + dy:r + dy + h, r + dx:r + dx + w] += dsoft[k]  # d/dI(q + k)
+        centre -= dsoft[k]  # d/dI(q)
+    out[r:r + h, r:r + w] += centre
+    return out[r:r + h, r:r + w]

@@ -1,0 +1,281 @@
+"""The event type: a frozen structure of arrays, and converters from common layouts.
+
+Conventions (kept everywhere in the toolkit):
+
+* ``x``, ``y``: float32 pixel coordinates, x = column, y = row. Raw sensor events sit on integer
+  pixel centres; rectified events are non-integer.
+* ``t``: float64 seconds (absolute; windows normalise time explicitly, see :func:`normalised_time`).
+* ``p``: int8 polarity in {-1, +1}.
+
+Events are sorted by time (non-decreasing); every constructor checks it, because window slicing by
+time relies on it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+__all__ = [
+    "Events",
+    "EventsError",
+    "from_arrays",
+    "from_mvsec",
+    "from_structured",
+    "load_npz",
+    "normalised_time",
+]
+
+
+class EventsError(ValueError):
+    """Raised for event data that cannot be used as given (the message names the problem)."""
+
+
+@dataclass(frozen=True, eq=False)
+class Events:
+    """A time-sorted set of events (structure of arrays; read-only arrays).
+
+    Attributes:
+        x, y: (N,) float32 pixel coordinates (x = column, y = row).
+        t: (N,) float64 timestamps in seconds, non-decreasing.
+        p: (N,) int8 polarities in {-1, +1}.
+        sensor_size: (height, width) of the sensor, or None when unknown.
+
+    Build one with :func:`from_arrays` (or the other converters), which validate the data; the
+    dataclass constructor itself validates too.
+    """
+
+    x: np.ndarray
+    y: np.ndarray
+    t: np.ndarray
+    p: np.ndarray
+    sensor_size: tuple[int, int] | None = None
+
+    def __post_init__(self) -> None:
+        _validate(self.x, self.y, self.t, self.p, self.sensor_size)
+        for name in ("x", "y", "t", "p"):
+            arr = getattr(self, name)
+            arr.setflags(write=False)
+
+    def __len__(self) -> int:
+        return int(self.t.shape[0])
+
+    def __repr__(self) -> str:
+        n = len(self)
+        span = f"{self.t[0]:.6f}..{self.t[-1]:.6f} s" if n else "empty"
+        return f"Events(n={n}, t={span}, sensor_size={self.sensor_size})"
+
+    @property
+    def duration_s(self) -> float:
+        """Time between the first and the last event (0 for fewer than two events)."""
+        return float(self.t[-1] - self.t[0]) if len(self) > 1 else 0.0
+
+    def slice_index(self, start: int, stop: int) -> Events:
+        """Events ``start:stop`` (indices clipped to the valid range)."""
+        n = len(self)
+        start = min(max(int(start), 0), n)
+        stop = min(max(int(stop), start), n)
+        return Events(self.x[start:stop], self.y[start:stop], self.t[start:stop], self.p[start:stop],
+                      self.sensor_size)
+
+    def slice_time(self, t0_s: float, t1_s: float) -> Events:
+        """Events with ``t0_s <= t < t1_s`` (half open, so consecutive windows never share an event)."""
+        if not (np.isfinite(t0_s) and np.isfinite(t1_s)):
+            raise EventsError(f"window bounds must be finite, got [{t0_s}, {t1_s})")
+        if t1_s < t0_s:
+            raise EventsError(f"window end {t1_s} is before its start {t0_s}")
+        i0 = int(np.searchsorted(self.t, t0_s, side="left"))
+        i1 = int(np.searchsorted(self.t, t1_s, side="left"))
+        return self.slice_index(i0, i1)
+
+    def windows_by_count(self, count: int) -> list[tuple[int, int]]:
+        """Consecutive index ranges of ``count`` events each (the last, shorter one is kept)."""
+        if count < 1:
+            raise EventsError(f"events per window must be >= 1, got {count}")
+        n = len(self)
+        return [(i, min(i + count, n)) for i in range(0, n, count)]
+
+    def windows_by_time(self, window_s: float) -> list[tuple[float, float]]:
+        """Consecutive windows ``[t0, t0 + window_s)`` covering the events from the first one."""
+        if not (window_s > 0 and np.isfinite(window_s)):
+            raise EventsError(f"window length must be a positive number of seconds, got {window_s}")
+        if len(self) == 0:
+            return []
+        start = float(self.t[0])
+        count = max(int(np.floor((float(self.t[-1]) - start) / window_s)) + 1, 1)
+        return [(start + k * window_s, start + (k + 1) * window_s) for k in range(count)]
+
+
+def normalised_time(t_s: np.ndarray, t0_s: float, t1_s: float) -> np.ndarray:
+    """``(t - t0) / (t1 - t0)`` as float64: 0 at the window start, 1 at its end."""
+    duration = float(t1_s) - float(t0_s)
+    if not duration > 0:
+        raise EventsError(f"zero_duration: window [{t0_s}, {t1_s}] has no positive length")
+    return (np.asarray(t_s, dtype=np.float64) - float(t0_s)) / duration
+
+
+def _validate(x, y, t, p, sensor_size) -> None:
+    arrays = {"x": x, "y": y, "t": t, "p": p}
+    dtypes = {"x": np.float32, "y": np.float32, "t": np.float64, "p": np.int8}
+    n = None
+    for name, arr in arrays.items():
+        if not isinstance(arr, np.ndarray):
+            raise EventsError(f"field {name!r} must be a numpy array, got {type(arr).__name__}")
+        if arr.ndim != 1:
+            raise EventsError(f"field {name!r} must be 1-D, got shape {arr.shape}")
+        if arr.dtype != dtypes[name]:
+            raise EventsError(f"field {name!r} must be {np.dtype(dtypes[name])}, got {arr.dtype} "
+                              "(use cmax.events.from_arrays to convert)")
+        if n is None:
+            n = arr.shape[0]
+        elif arr.shape[0] != n:
+            raise EventsError(f"fields have different lengths: x has {n}, {name} has {arr.shape[0]}")
+    for name in ("x", "y", "t"):
+        if not np.all(np.isfinite(arrays[name])):
+            bad = int(np.count_nonzero(~np.isfinite(arrays[name])))
+            raise EventsError(f"field {name!r} holds {bad} NaN/inf value(s)")
+    if n and not np.all((p == 1) | (p == -1)):
+        raise EventsError("polarity must be -1 or +1 after conversion")
+    if n and n > 1 and np.any(np.diff(t) < 0):
+        first = int(np.argmax(np.diff(t) < 0))
+        raise EventsError(f"timestamps are not sorted: t[{first}]={t[first]!r} > t[{first + 1}]={t[first + 1]!r}")
+    if sensor_size is not None:
+        if (len(sensor_size) != 2 or int(sensor_size[0]) < 1 or int(sensor_size[1]) < 1):
+            raise EventsError(f"sensor_size must be (height, width) with positive entries, got {sensor_size}")
+        h, w = int(sensor_size[0]), int(sensor_size[1])
+        if n:
+            # Coordinates are pixel centres: a rectified event may lie up to half a pixel outside.
+            if x.min() < -0.5 or x.max() > w - 0.5 or y.min() < -0.5 or y.max() > h - 0.5:
+                raise EventsError(
+                    f"coordinates outside the sensor {h}x{w} (height x width): x in [{x.min()}, {x.max()}], "
+                    f"y in [{y.min()}, {y.max()}]"
+                )
+
+
+def _convert_polarity(p) -> np.ndarray:
+    p = np.asarray(p)
+    if p.dtype == np.bool_:
+        return np.where(p, 1, -1).astype(np.int8)
+    if p.size == 0:
+        return p.astype(np.int8)
+    if not np.issubdtype(p.dtype, np.number):
+        raise EventsError(f"polarity has a non-numeric dtype {p.dtype}")
+    if not np.all(np.isfinite(p)):
+        raise EventsError("polarity holds NaN/inf")
+    values = np.unique(p)
+    if np.all(np.isin(values, (-1, 1))):
+        return p.astype(np.int8)
+    if np.all(np.isin(values, (0, 1))):
+        return np.where(p > 0, 1, -1).astype(np.int8)
+    raise EventsError(
+        f"polarity values {values[:6].tolist()} are not one of the encodings bool, {{0, 1}} or {{-1, +1}}"
+    )
+
+
+def _convert_time(t, time_unit: str | None) -> np.ndarray:
+    t = np.asarray(t)
+    if not np.issubdtype(t.dtype, np.number):
+        raise EventsError(f"time has a non-numeric dtype {t.dtype}")
+    if time_unit is None:
+        time_unit = "us" if np.issubdtype(t.dtype, np.integer) else "s"
+    scale = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
+    if time_unit not in scale:
+        raise EventsError(f"unknown time unit {time_unit!r}; use one of {sorted(scale)}")
+    if time_unit == "s":
+        return t.astype(np.float64)
+    # Integer microseconds: subtract nothing (absolute times stay absolute); float64 keeps
+    # microsecond resolution for about 285 years of seconds.
+    return t.astype(np.float64) * scale[time_unit]
+
+
+def from_arrays(x, y, t, p, sensor_size: tuple[int, int] | None = None, *,
+                time_unit: str | None = None) -> Events:
+    """Events from separate arrays, converting dtypes.
+
+    Args:
+        x, y: pixel coordinates (any real dtype).
+        t: timestamps; integer arrays are taken as microseconds, floating ones as seconds, unless
+            ``time_unit`` ("s", "ms", "us", "ns") says otherwise.
+        p: polarity as bool, {0, 1} or {-1, +1}.
+        sensor_size: (height, width), checked against the coordinates when given.
+    """
+    arrays = [np.asarray(a) for a in (x, y, t, p)]
+    for name, arr in zip("xytp", arrays):
+        if arr.ndim != 1:
+            raise EventsError(f"field {name!r} must be 1-D, got shape {arr.shape}")
+    lengths = {len(a) for a in arrays}
+    if len(lengths) != 1:
+        raise EventsError(f"fields have different lengths: {[len(a) for a in arrays]}")
+    for name, arr in zip("xy", arrays[:2]):
+        if arr.dtype == np.bool_ or not np.issubdtype(arr.dtype, np.number):
+            raise EventsError(f"field {name!r} has a non-numeric dtype {arr.dtype}")
+    xs = arrays[0].astype(np.float32)
+    ys = arrays[1].astype(np.float32)
+    ts = _convert_time(arrays[2], time_unit)
+    ps = _convert_polarity(arrays[3])
+    size = None if sensor_size is None else (int(sensor_size[0]), int(sensor_size[1]))
+    return Events(xs, ys, ts, ps, size)
+
+
+def from_mvsec(array, sensor_size: tuple[int, int] | None = (260, 346)) -> Events:
+    """Events from MVSEC's (N, 4) float64 layout: columns x, y, t [s], p in {-1, +1}."""
+    a = np.asarray(array)
+    if a.ndim != 2 or a.shape[1] != 4:
+        raise EventsError(f"MVSEC events must have shape (N, 4) [x, y, t, p], got {a.shape}")
+    return from_arrays(a[:, 0], a[:, 1], a[:, 2], a[:, 3], sensor_size, time_unit="s")
+
+
+def from_structured(array, sensor_size: tuple[int, int] | None = None, *,
+                    time_unit: str | None = None) -> Events:
+    """Events from a structured array with fields x, y, t, p (tonic, DSEC, aedat layouts).
+
+    Integer ``t`` is taken as microseconds unless ``time_unit`` says otherwise; polarity may be bool,
+    {0, 1} or {-1, +1}. Fields named ``timestamp`` / ``polarity`` are accepted as aliases.
+    """
+    a = np.asarray(array)
+    names = a.dtype.names
+    if names is None:
+        raise EventsError("expected a structured array with fields x, y, t, p; got a plain array "
+                          f"of dtype {a.dtype} (use from_mvsec for (N, 4) arrays)")
+    aliases = {"t": ("t", "timestamp", "ts"), "p": ("p", "polarity", "pol"), "x": ("x",), "y": ("y",)}
+    fields = {}
+    for key, options in aliases.items():
+        found = [o for o in options if o in names]
+        if not found:
+            raise EventsError(f"structured array lacks field {key!r} (has {list(names)})")
+        fields[key] = a[found[0]]
+    return from_arrays(fields["x"], fields["y"], fields["t"], fields["p"], sensor_size, time_unit=time_unit)
+
+
+def load_npz(path: str | Path, sensor_size: tuple[int, int] | None = None, *,
+             time_unit: str | None = None) -> Events:
+    """Events from an ``.npz`` holding arrays t, x, y, p (integer t = microseconds).
+
+    When ``sensor_size`` is None, a ``sensor_size`` / ``height`` + ``width`` entry in the file is used
+    if present.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise EventsError(f"{path}: no such file")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            missing = [k for k in "txyp" if k not in data.files]
+            if missing:
+                raise EventsError(f"{path}: missing array(s) {missing} (has {data.files})")
+            arrays = {k: data[k] for k in "txyp"}
+            if sensor_size is None:
+                if "sensor_size" in data.files:
+                    sensor_size = tuple(int(v) for v in data["sensor_size"])
+                elif "height" in data.files and "width" in data.files:
+                    sensor_size = (int(data["height"]), int(data["width"]))
+    except EventsError:
+        raise
+    except Exception as exc:  # zipfile.BadZipFile, EOFError, ValueError, ...
+        raise EventsError(f"{path}: cannot read as .npz ({type(exc).__name__}: {exc})") from exc
+    try:
+        return from_arrays(arrays["x"], arrays["y"], arrays["t"], arrays["p"], sensor_size,
+                           time_unit=time_unit)
+    except EventsError as exc:
+        raise EventsError(f"{path}: {exc}") from exc

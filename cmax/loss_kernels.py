@@ -1,0 +1,344 @@
+"""The shared warp-and-splat kernels and the average-timestamp loss (Zhu et al. 2019, sec. 3.2).
+
+Every CMax objective in the toolkit, and the networks' training loss, runs on these kernels.
+
+Inputs are plain 1-D arrays for one window:
+
+* ``x``, ``y``: event coordinates in pixels (x = column, y = row);
+* ``tau``: normalised event time, ``(t - t0) / (t1 - t0)`` in [0, 1];
+* ``pol``: polarity channel, 0 for positive and 1 for negative events;
+* ``u``, ``v``: per-event flow in **pixels per window** (px/s times ``t1 - t0``), so that the warp
+  (paper eq. 4) reads ``x' = x + (tau_ref - tau) u``, ``y' = y + (tau_ref - tau) v``.
+
+Splatting uses the bilinear kernel ``k_b(a) = max(0, 1 - |a|)``; weight that lands outside the image
+is dropped, never wrapped. The average-timestamp image of polarity p at reference ``tau_ref``
+(paper eq. 5) is
+
+    T_p(q) = sum_i [p_i = p] k_b(q_x - x'_i) k_b(q_y - y'_i) tau_i / (S1_p(q) + eps),
+    S1_p(q) = sum_i [p_i = p] k_b(q_x - x'_i) k_b(q_y - y'_i),
+
+where the event's own timestamp is used at every reference (as the paper says; using ``1 - tau`` for
+the backward term has a degenerate minimum). The loss (eqs. 6-8) is
+
+    L = sum_refs  sum_q (T_+(q)^2 + T_-(q)^2) / Z_ref,
+
+with ``Z_ref = 1`` or, with ``normalize=True``, the number of (pixel, polarity) cells that received
+weight at that reference (held constant in the gradient: it is piecewise constant).
+
+The gradient is exact: with ``dL/dw_iq = (2 T_q / (S1_q + eps)) (tau_i - T_q) / Z`` and the bilinear
+weight's derivative, ``dL/du_i = (tau_ref - tau_i) dL/dx'_i``. At a pixel boundary the bilinear kernel
+is not differentiable; the kernels take the one-sided derivative of ``floor`` (that of the cell the
+event lies in).
+
+Cost: both passes touch only the pixels that received events (a touched list), so a call is O(N)
+whatever the image size; the workspace is cleared the same way.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from . import _numba_setup  # noqa: F401  (threading layer before any kernel compiles)
+
+__all__ = [
+    "TimestampLoss",
+    "splat",
+    "splat_vjp",
+    "timestamp_loss",
+    "timestamp_images",
+    "warp",
+]
+
+
+@njit(cache=True, inline="always")
+def _cell(xw, yw):
+    x0 = np.floor(xw)
+    y0 = np.floor(yw)
+    return int(x0), int(y0), xw - x0, yw - y0
+
+
+@njit(cache=True)
+def _ts_loss_kernel(x, y, tau, pol, u, v, tau_refs, height, width, eps, normalize, want_grad,
+                    s1, st, touched, gu, gv, losses):
+    """Fused timestamp loss (+ gradient). ``s1``/``st`` are zeroed workspaces of size 2*H*W and are
+    left zeroed; ``touched`` has room for min(4N, 2HW) indices; ``gu``/``gv`` are overwritten."""
+    n = x.shape[0]
+    hw = height * width
+    if want_grad:
+        for i in range(n):
+            gu[i] = 0.0
+            gv[i] = 0.0
+    total = 0.0
+    for r in range(tau_refs.shape[0]):
+        tr = tau_refs[r]
+        nt = 0
+        # pass 1: splat weights and weighted timestamps
+        for i in range(n):
+            dt = tr - tau[i]
+            x0, y0, fx, fy = _cell(x[i] + dt * u[i], y[i] + dt * v[i])
+            base = pol[i] * hw
+            for c in range(4):
+                xx = x0 + (c & 1)
+                yy = y0 + (c >> 1)
+                if xx < 0 or xx >= width or yy < 0 or yy >= height:
+                    continue
+                w = (fx if (c & 1) else 1.0 - fx) * (fy if (c >> 1) else 1.0 - fy)
+                if w <= 0.0:
+                    continue
+                q = base + yy * width + xx
+                if s1[q] == 0.0:
+                    touched[nt] = q
+                    nt += 1
+                s1[q] += w
+                st[q] += w * tau[i]
+        # per pixel: T, loss; keep (A, B) of dL/dw = A tau_i + B in the workspace
+        lr = 0.0
+        for k in range(nt):
+            q = touched[k]
+            den = s1[q] + eps
+            tq = st[q] / den
+            lr += tq * tq
+            a = 2.0 * tq / den
+            s1[q] = a
+            st[q] = -a * tq
+        z = float(nt) if (normalize and nt > 0) else 1.0
+        losses[r] = lr / z
+        total += lr / z
+        # pass 2: gather the gradient
+        if want_grad:
+            inv_z = 1.0 / z
+            for i in range(n):
+                dt = tr - tau[i]
+                x0, y0, fx, fy = _cell(x[i] + dt * u[i], y[i] + dt * v[i])
+                base = pol[i] * hw
+                gx = 0.0
+                gy = 0.0
+                for c in range(4):
+                    xx = x0 + (c & 1)
+                    yy = y0 + (c >> 1)
+                    if xx < 0 or xx >= width or yy < 0 or yy >= height:
+                        continue
+                    q = base + yy * width + xx
+                    g = s1[q] * tau[i] + st[q]
+                    if g == 0.0:
+                        continue
+                    wx = fx if (c & 1) else 1.0 - fx
+                    wy = fy if (c >> 1) else 1.0 - fy
+                    sx = 1.0 if (c & 1) else -1.0
+                    sy = 1.0 if (c >> 1) else -1.0
+                    gx += g * sx * wy
+                    gy += g * sy * wx
+                gu[i] += gx * dt * inv_z
+                gv[i] += gy * dt * inv_z
+        for k in range(nt):
+            q = touched[k]
+            s1[q] = 0.0
+            st[q] = 0.0
+    return total
+
+
+@njit(cache=True)
+def _ts_images_kernel(x, y, tau, pol, u, v, tau_ref, height, width, eps):
+    hw = height * width
+    s1 = np.zeros(2 * hw)
+    st = np.zeros(2 * hw)
+    for i in range(x.shape[0]):
+        dt = tau_ref - tau[i]
+        x0, y0, fx, fy = _cell(x[i] + dt * u[i], y[i] + dt * v[i])
+        base = pol[i] * hw
+        for c in range(4):
+            xx = x0 + (c & 1)
+            yy = y0 + (c >> 1)
+            if xx < 0 or xx >= width or yy < 0 or yy >= height:
+                continue
+            w = (fx if (c & 1) else 1.0 - fx) * (fy if (c >> 1) else 1.0 - fy)
+            q = base + yy * width + xx
+            s1[q] += w
+            st[q] += w * tau[i]
+    return s1.reshape((2, height, width)), (st / (s1 + eps)).reshape((2, height, width))
+
+
+@njit(cache=True)
+def _splat_kernel(xw, yw, channel, weight, num_channels, height, width):
+    hw = height * width
+    img = np.zeros(num_channels * hw)
+    for i in range(xw.shape[0]):
+        x0, y0, fx, fy = _cell(xw[i], yw[i])
+        base = channel[i] * hw
+        for c in range(4):
+            xx = x0 + (c & 1)
+            yy = y0 + (c >> 1)
+            if xx < 0 or xx >= width or yy < 0 or yy >= height:
+                continue
+            w = (fx if (c & 1) else 1.0 - fx) * (fy if (c >> 1) else 1.0 - fy)
+            img[base + yy * width + xx] += w * weight[i]
+    return img.reshape((num_channels, height, width))
+
+
+@njit(cache=True)
+def _splat_vjp_kernel(xw, yw, channel, weight, grad_img, height, width):
+    n = xw.shape[0]
+    hw = height * width
+    gflat = grad_img.ravel()
+    gx_out = np.zeros(n)
+    gy_out = np.zeros(n)
+    for i in range(n):
+        x0, y0, fx, fy = _cell(xw[i], yw[i])
+        base = channel[i] * hw
+        gx = 0.0
+        gy = 0.0
+        for c in range(4):
+            xx = x0 + (c & 1)
+            yy = y0 + (c >> 1)
+            if xx < 0 or xx >= width or yy < 0 or yy >= height:
+                continue
+            g = gflat[base + yy * width + xx]
+            wx = fx if (c & 1) else 1.0 - fx
+            wy = fy if (c >> 1) else 1.0 - fy
+            gx += g * (1.0 if (c & 1) else -1.0) * wy
+            gy += g * (1.0 if (c >> 1) else -1.0) * wx
+        gx_out[i] = gx * weight[i]
+        gy_out[i] = gy * weight[i]
+    return gx_out, gy_out
+
+
+def _f64(a, name, n=None):
+    arr = np.ascontiguousarray(a, dtype=np.float64)
+    if arr.ndim != 1:
+        raise ValueError(f"{name} must be 1-D, got shape {arr.shape}")
+    if n is not None and arr.shape[0] != n:
+        raise ValueError(f"{name} has {arr.shape[0]} entries, expected {n}")
+    return arr
+
+
+def _channels(pol, n, name="pol", num_channels=2):
+    c = np.ascontiguousarray(pol, dtype=np.int64)
+    if c.ndim != 1 or c.shape[0] != n:
+        raise ValueError(f"{name} must be 1-D with {n} entries, got shape {c.shape}")
+    if n and (c.min() < 0 or c.max() >= num_channels):
+        raise ValueError(f"{name} must hold channel indices in [0, {num_channels}), got "
+                         f"[{c.min()}, {c.max()}] (use polarity_channel(p) for p in {{-1, +1}})")
+    return c
+
+
+def polarity_channel(p) -> np.ndarray:
+    """Channel index per event: 0 for p > 0, 1 for p <= 0."""
+    return (np.asarray(p) <= 0).astype(np.int64)
+
+
+__all__.append("polarity_channel")
+
+
+def warp(x, y, tau, u, v, tau_ref: float):
+    """Warped coordinates ``x + (tau_ref - tau) u, y + (tau_ref - tau) v`` (paper eq. 4), float64."""
+    dt = float(tau_ref) - np.asarray(tau, dtype=np.float64)
+    return (np.asarray(x, dtype=np.float64) + dt * np.asarray(u, dtype=np.float64),
+            np.asarray(y, dtype=np.float64) + dt * np.asarray(v, dtype=np.float64))
+
+
+def splat(xw, yw, shape: tuple[int, int], channel=None, weight=None, num_channels: int = 1) -> np.ndarray:
+    """Bilinear splat of points into (num_channels, H, W) float64 (the image of warped events).
+
+    ``channel`` (int per point, default 0) picks the image; ``weight`` (default 1) scales each point.
+    """
+    xw = _f64(xw, "xw")
+    n = xw.shape[0]
+    yw = _f64(yw, "yw", n)
+    ch = np.zeros(n, np.int64) if channel is None else _channels(channel, n, "channel", num_channels)
+    wt = np.ones(n) if weight is None else _f64(weight, "weight", n)
+    return _splat_kernel(xw, yw, ch, wt, int(num_channels), int(shape[0]), int(shape[1]))
+
+
+def splat_vjp(xw, yw, grad_image: np.ndarray, channel=None, weight=None):
+    """Vector-Jacobian product of :func:`splat`: given dL/dImage (C, H, W), return (dL/dxw, dL/dyw)."""
+    g = np.ascontiguousarray(grad_image, dtype=np.float64)
+    if g.ndim == 2:
+        g = g[None]
+    xw = _f64(xw, "xw")
+    n = xw.shape[0]
+    yw = _f64(yw, "yw", n)
+    ch = np.zeros(n, np.int64) if channel is None else _channels(channel, n, "channel", g.shape[0])
+    wt = np.ones(n) if weight is None else _f64(weight, "weight", n)
+    return _splat_vjp_kernel(xw, yw, ch, wt, g, int(g.shape[1]), int(g.shape[2]))
+
+
+def timestamp_images(x, y, tau, pol, u, v, tau_ref: float, shape: tuple[int, int], eps: float = 1e-9):
+    """(S1, T): per-polarity weight images and average-timestamp images, each (2, H, W) float64."""
+    x = _f64(x, "x")
+    n = x.shape[0]
+    return _ts_images_kernel(x, _f64(y, "y", n), _f64(tau, "tau", n), _channels(pol, n),
+                             _f64(u, "u", n), _f64(v, "v", n), float(tau_ref), int(shape[0]),
+                             int(shape[1]), float(eps))
+
+
+class TimestampLoss:
+    """The timestamp loss on a fixed image size, with a reusable workspace (not thread-safe).
+
+    Args:
+        shape: (height, width) of the image the events are splatted into.
+        tau_refs: reference times in normalised window time (default: start and end, eq. 8).
+        eps: added to the weight sum in T's denominator (T = St / (S1 + eps)).
+        normalize: divide each reference's sum by the number of cells that received weight.
+    """
+
+    def __init__(self, shape: tuple[int, int], tau_refs=(0.0, 1.0), eps: float = 1e-9,
+                 normalize: bool = True) -> None:
+        self.height, self.width = int(shape[0]), int(shape[1])
+        if self.height < 1 or self.width < 1:
+            raise ValueError(f"image shape must be positive, got {shape}")
+        self.tau_refs = np.ascontiguousarray(tau_refs, dtype=np.float64).ravel()
+        if self.tau_refs.size == 0:
+            raise ValueError("at least one reference time is needed")
+        if not eps >= 0:
+            raise ValueError(f"eps must be >= 0, got {eps}")
+        self.eps = float(eps)
+        self.normalize = bool(normalize)
+        size = 2 * self.height * self.width
+        self._s1 = np.zeros(size)
+        self._st = np.zeros(size)
+        self._touched = np.zeros(min(size, 4096), dtype=np.int64)
+        self.last_losses = np.zeros(self.tau_refs.size)
+
+    def _prepare(self, n: int) -> None:
+        need = min(4 * n, self._s1.size)
+        if self._touched.size < need:
+            self._touched = np.zeros(need, dtype=np.int64)
+
+    def __call__(self, x, y, tau, pol, u, v, grad: bool = True):
+        """Loss and, when ``grad``, its gradient (dL/du, dL/dv) per event (float64 arrays).
+
+        ``x, y, tau, u, v`` are float64 and ``pol`` int64 (0/1) 1-D arrays of one length; use
+        :func:`timestamp_loss` for validated, converting input.
+        """
+        n = x.shape[0]
+        self._prepare(n)
+        gu = np.empty(n) if grad else np.empty(0)
+        gv = np.empty(n) if grad else np.empty(0)
+        loss = _ts_loss_kernel(x, y, tau, pol, u, v, self.tau_refs, self.height, self.width, self.eps,
+                               self.normalize, grad, self._s1, self._st, self._touched, gu, gv,
+                               self.last_losses)
+        return (loss, gu, gv) if grad else loss
+
+
+def timestamp_loss(x, y, tau, pol, u, v, shape: tuple[int, int], tau_refs=(0.0, 1.0), eps: float = 1e-9,
+                   normalize: bool = True, grad: bool = True):
+    """The timestamp loss (paper eqs. 5-8) of one window, with its exact gradient.
+
+    Args:
+        x, y: (N,) pixel coordinates. tau: (N,) normalised time in [0, 1]. pol: (N,) channel 0/1
+            (see :func:`polarity_channel`). u, v: (N,) flow in pixels per window.
+        shape: (height, width). tau_refs: reference times (default start and end of the window).
+        eps: denominator offset of T. normalize: divide by the number of cells with events.
+        grad: also return the gradient.
+
+    Returns:
+        ``loss`` or ``(loss, dL/du, dL/dv)``.
+    """
+    x = _f64(x, "x")
+    n = x.shape[0]
+    y, tau, u, v = (_f64(a, name, n) for a, name in ((y, "y"), (tau, "tau"), (u, "u"), (v, "v")))
+    for name, arr in (("x", x), ("y", y), ("tau", tau), ("u", u), ("v", v)):
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"{name} holds NaN/inf")
+    return TimestampLoss(shape, tau_refs, eps, normalize)(x, y, tau, _channels(pol, n), u, v, grad)

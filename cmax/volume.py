@@ -1,0 +1,121 @@
+"""The discretized event volume (Zhu et al. 2019, sec. 3.1, eqs. 1-3).
+
+    t*_i   = (B - 1) (t_i - t_0) / (t_N - t_0)
+    V(x, y, t) = sum_i p_i k_b(x - x_i) k_b(y - y_i) k_b(t - t*_i),   k_b(a) = max(0, 1 - |a|)
+
+``t_0`` and ``t_N`` are the first and last event times unless the window bounds are given. The last
+event has t* = B - 1 exactly and lands, whole, in bin B - 1 (a known bug elsewhere drops it).
+Weights that fall outside the image are dropped, never wrapped.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+from . import _numba_setup
+from .events import Events, EventsError
+
+__all__ = ["event_volume"]
+
+
+@njit(cache=True, inline="always")
+def _splat_volume_one(buf, b_off, x, y, tstar, w, num_bins, height, width):
+    """Add weight ``w`` of one event to ``buf`` (flat, channels offset by ``b_off``)."""
+    hw = height * width
+    b0 = int(np.floor(tstar))
+    ft = tstar - b0
+    x0 = int(np.floor(x))
+    y0 = int(np.floor(y))
+    fx = x - x0
+    fy = y - y0
+    for db in range(2):
+        b = b0 + db
+        wt = (1.0 - ft) if db == 0 else ft
+        if wt == 0.0 or b < 0 or b >= num_bins:
+            continue
+        for dy in range(2):
+            yy = y0 + dy
+            wy = (1.0 - fy) if dy == 0 else fy
+            if wy == 0.0 or yy < 0 or yy >= height:
+                continue
+            for dx in range(2):
+                xx = x0 + dx
+                wx = (1.0 - fx) if dx == 0 else fx
+                if wx == 0.0 or xx < 0 or xx >= width:
+                    continue
+                buf[b_off + b * hw + yy * width + xx] += w * wt * wy * wx
+
+
+@njit(cache=True, parallel=True)
+def _volume_kernel(x, y, t, p, t0, t1, num_bins, height, width, split_polarity, num_threads):
+    n = x.shape[0]
+    channels = 2 * num_bins if split_polarity else num_bins
+    size = channels * height * width
+    scale = (num_bins - 1) / (t1 - t0) if t1 > t0 else 0.0
+    bufs = np.zeros((num_threads, size), dtype=np.float64)
+    chunk = (n + num_threads - 1) // num_threads
+    for k in prange(num_threads):
+        start = k * chunk
+        stop = min(n, start + chunk)
+        buf = bufs[k]
+        for i in range(start, stop):
+            tstar = (t[i] - t0) * scale
+            if split_polarity:
+                off = 0 if p[i] > 0 else num_bins * height * width
+                _splat_volume_one(buf, off, float(x[i]), float(y[i]), tstar, 1.0, num_bins, height, width)
+            else:
+                _splat_volume_one(buf, 0, float(x[i]), float(y[i]), tstar, float(p[i]), num_bins, height, width)
+    out = np.zeros(size, dtype=np.float32)
+    for j in prange(size):
+        s = 0.0
+        for k in range(num_threads):
+            s += bufs[k, j]
+        out[j] = s
+    return out.reshape((channels, height, width))
+
+
+def event_volume(events: Events, num_bins: int = 9, sensor_size: tuple[int, int] | None = None, *,
+                 t0_s: float | None = None, t1_s: float | None = None, split_polarity: bool = False,
+                 num_threads: int = 1) -> np.ndarray:
+    """The discretized event volume of ``events``.
+
+    Args:
+        events: the window's events.
+        num_bins: B >= 2, the number of time bins.
+        sensor_size: (height, width); defaults to ``events.sensor_size``.
+        t0_s, t1_s: the time that maps to bin 0 and to bin B - 1; default: the first and last event.
+            Events outside [t0, t1] keep only the weight that falls inside the bins.
+        split_polarity: False: one signed volume (B, H, W), weight p_i (the paper). True: unsigned
+            counts with separate channels per polarity, (2B, H, W): bins 0..B-1 positive events,
+            B..2B-1 negative events.
+        num_threads: threads to split the events over (each with its own buffer).
+
+    Returns:
+        (B, H, W) or (2B, H, W) float32 (accumulated in float64 per thread, rounded once).
+
+    Raises:
+        EventsError: zero-duration window with more than one event, bad sizes.
+    """
+    if int(num_bins) < 2:
+        raise EventsError(f"num_bins must be >= 2, got {num_bins}")
+    size = sensor_size if sensor_size is not None else events.sensor_size
+    if size is None:
+        raise EventsError("sensor_size unknown: pass sensor_size=(height, width)")
+    height, width = int(size[0]), int(size[1])
+    if events.sensor_size is not None and tuple(events.sensor_size) != (height, width):
+        raise EventsError(f"sensor_size {(height, width)} does not match the events' {events.sensor_size}")
+    n = len(events)
+    channels = 2 * int(num_bins) if split_polarity else int(num_bins)
+    if n == 0:
+        return np.zeros((channels, height, width), dtype=np.float32)
+    t0 = float(events.t[0]) if t0_s is None else float(t0_s)
+    t1 = float(events.t[-1]) if t1_s is None else float(t1_s)
+    if not t1 > t0:
+        if n == 1 and t0_s is None and t1_s is None:
+            t1 = t0  # a single event: t* = 0, bin 0
+        else:
+            raise EventsError(f"zero_duration: window [{t0}, {t1}] has no positive length ({n} events)")
+    threads = _numba_setup.check_num_threads(num_threads)
+    return _volume_kernel(events.x, events.y, events.t, events.p, t0, t1, int(num_bins), height, width,
+                          bool(split_polarity), threads)
