@@ -104,7 +104,14 @@ class Events:
         if len(self) == 0:
             return []
         start = float(self.t[0])
-        count = max(int(np.floor((float(self.t[-1]) - start) / window_s)) + 1, 1)
+        last = float(self.t[-1])
+        count = max(int(np.floor((last - start) / window_s)) + 1, 1)
+        # the quotient above is rounded: make the last window [start + (count-1) w, start + count w)
+        # really hold the last event (half open), so no event is dropped and none ends up empty
+        while start + count * window_s <= last:
+            count += 1
+        while count > 1 and start + (count - 1) * window_s > last:
+            count -= 1
         return [(start + k * window_s, start + (k + 1) * window_s) for k in range(count)]
 
 

@@ -43,6 +43,7 @@ from . import _numba_setup  # noqa: F401  (threading layer before any kernel com
 
 __all__ = [
     "TimestampLoss",
+    "sample",
     "splat",
     "splat_vjp",
     "timestamp_loss",
@@ -58,9 +59,9 @@ def _cell(xw, yw):
     return int(x0), int(y0), xw - x0, yw - y0
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _ts_loss_kernel(x, y, tau, pol, u, v, tau_refs, height, width, eps, normalize, want_grad,
-                    s1, st, touched, gu, gv, losses):
+                    s1, st, touched, gu, gv, losses, counts):
     """Fused timestamp loss (+ gradient). ``s1``/``st`` are zeroed workspaces of size 2*H*W and are
     left zeroed; ``touched`` has room for min(4N, 2HW) indices; ``gu``/``gv`` are overwritten."""
     n = x.shape[0]
@@ -103,6 +104,7 @@ def _ts_loss_kernel(x, y, tau, pol, u, v, tau_refs, height, width, eps, normaliz
             s1[q] = a
             st[q] = -a * tq
         z = float(nt) if (normalize and nt > 0) else 1.0
+        counts[r] = nt
         losses[r] = lr / z
         total += lr / z
         # pass 2: gather the gradient
@@ -203,6 +205,27 @@ def _splat_vjp_kernel(xw, yw, channel, weight, grad_img, height, width):
     return gx_out, gy_out
 
 
+@njit(cache=True)
+def _sample_kernel(image, xw, yw, channel, height, width):
+    n = xw.shape[0]
+    hw = height * width
+    flat = image.ravel()
+    out = np.zeros(n)
+    for i in range(n):
+        x0, y0, fx, fy = _cell(xw[i], yw[i])
+        base = channel[i] * hw
+        acc = 0.0
+        for c in range(4):
+            xx = x0 + (c & 1)
+            yy = y0 + (c >> 1)
+            if xx < 0 or xx >= width or yy < 0 or yy >= height:
+                continue
+            w = (fx if (c & 1) else 1.0 - fx) * (fy if (c >> 1) else 1.0 - fy)
+            acc += w * flat[base + yy * width + xx]
+        out[i] = acc
+    return out
+
+
 def _f64(a, name, n=None):
     arr = np.ascontiguousarray(a, dtype=np.float64)
     if arr.ndim != 1:
@@ -248,6 +271,21 @@ def splat(xw, yw, shape: tuple[int, int], channel=None, weight=None, num_channel
     ch = np.zeros(n, np.int64) if channel is None else _channels(channel, n, "channel", num_channels)
     wt = np.ones(n) if weight is None else _f64(weight, "weight", n)
     return _splat_kernel(xw, yw, ch, wt, int(num_channels), int(shape[0]), int(shape[1]))
+
+
+def sample(image: np.ndarray, xw, yw, channel=None) -> np.ndarray:
+    """Bilinear sample of a (C, H, W) (or (H, W)) image at points, zero outside (the adjoint of splat).
+
+    ``sum_q k_b(q_x - xw) k_b(q_y - yw) image[channel, q]`` per point, float64 (N,).
+    """
+    img = np.ascontiguousarray(image, dtype=np.float64)
+    if img.ndim == 2:
+        img = img[None]
+    xw = _f64(xw, "xw")
+    n = xw.shape[0]
+    yw = _f64(yw, "yw", n)
+    ch = np.zeros(n, np.int64) if channel is None else _channels(channel, n, "channel", img.shape[0])
+    return _sample_kernel(img, xw, yw, ch, int(img.shape[1]), int(img.shape[2]))
 
 
 def splat_vjp(xw, yw, grad_image: np.ndarray, channel=None, weight=None):
@@ -299,6 +337,12 @@ class TimestampLoss:
         self._st = np.zeros(size)
         self._touched = np.zeros(min(size, 4096), dtype=np.int64)
         self.last_losses = np.zeros(self.tau_refs.size)
+        self.last_counts = np.zeros(self.tau_refs.size, dtype=np.int64)
+
+    @property
+    def last_touched(self) -> float:
+        """Mean number of cells that received weight per reference, at the last call."""
+        return float(self.last_counts.mean())
 
     def _prepare(self, n: int) -> None:
         need = min(4 * n, self._s1.size)
@@ -317,7 +361,7 @@ class TimestampLoss:
         gv = np.empty(n) if grad else np.empty(0)
         loss = _ts_loss_kernel(x, y, tau, pol, u, v, self.tau_refs, self.height, self.width, self.eps,
                                self.normalize, grad, self._s1, self._st, self._touched, gu, gv,
-                               self.last_losses)
+                               self.last_losses, self.last_counts)
         return (loss, gu, gv) if grad else loss
 
 

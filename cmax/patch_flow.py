@@ -1,24 +1,116 @@
-"""Per-patch optical flow for one window of events (interface; solver being written)."""
+"""Per-patch optical flow for one window of events, by minimising the timestamp loss.
+
+Method (deterministic: no random start):
+
+1. Time is normalised over the window, ``tau = (t - t0) / (t1 - t0)``; the solver works in pixels
+   per window and returns pixels per second.
+2. **Continuity at zero flow.** On integer pixel coordinates the paper's average timestamp
+   ``T = St / S1`` jumps when a warped event first spills weight into an empty pixel, so the loss is
+   discontinuous at zero flow and a gradient method never leaves it. The solver uses
+   ``T = St / (S1 + eps)`` with ``eps`` of a few hundredths of an event: a pixel that receives a
+   small weight ``w`` now has ``T ~ w tau / eps``, continuous in the flow, and the gradient sees the
+   blur. (A fixed, seeded sub-pixel ``dither`` of the coordinates is available as well; it is off by
+   default because it blurs the image and costs accuracy.)
+3. **No push-out.** Events are splatted into a canvas larger than the sensor by
+   ``canvas_margin_px`` on every side, so a flow cannot lower the loss by pushing events out of
+   the image; each level's loss is divided by a constant (its value's number of touched cells at zero
+   flow), which keeps the numbers near 1 without making the loss flat near zero flow, as a
+   per-evaluation count would.
+4. **Global search.** The loss landscape of a textured scene has a basin about one texture feature
+   wide, so a local method needs a start inside it. The global flow is searched on a grid of flows
+   on a strongly downscaled image; its best local minima are refined (L-BFGS) and kept as
+   candidates.
+5. **Coarse to fine.** Patch grids of decreasing size, each initialised from the coarser field at
+   its patch centres. On the first grid every patch also tries each global candidate on its own
+   events and keeps the best, so a scene with several motions is not pulled to their average.
+   Each level runs L-BFGS (scipy) on the analytic gradient of
+   ``L_time / Z + smooth_weight * L_smooth / num_patches`` with the Charbonnier smoothness of paper
+   eq. 9 between neighbouring patches (pixels per window). Coarse levels use a downscaled image and
+   a deterministic subsample of the events.
+"""
 
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
+from scipy.optimize import minimize
 
 from .events import Events
+from .loss_kernels import TimestampLoss, sample, timestamp_images, warp
+from .patch_model import MODELS, PatchGrid, PatchSampler
+from .smoothness import charbonnier_smoothness
 
-__all__ = ["FlowResult", "PatchFlowConfig", "solve_patch_flow"]
+__all__ = ["FlowResult", "PatchFlowConfig", "PatchFlowSolver", "solve_patch_flow"]
 
 
 @dataclass(frozen=True)
 class PatchFlowConfig:
-    """Settings of the patch-flow solver (all recorded as attributes of a result file)."""
+    """Settings of the patch-flow solver (all recorded as attributes of a result file).
+
+    patch_size: final patch size in pixels. model: "constant" or "bilinear" patch flow.
+    coarse_patch_sizes: intermediate grids between the global flow and ``patch_size``.
+    level_scales: image scale of each level (global refinement, each coarse grid, final); 1 = full.
+    max_events_coarse: events used at levels with scale < 1 (deterministic stride subsample).
+    smooth_weight, smooth_eps: Charbonnier smoothness weight and constant (px per window).
+    tau_refs: reference times of the loss in normalised window time (more than two: multi-reference).
+    eps: offset of the average-timestamp denominator, in units of one event's weight.
+    canvas_margin_px: padding of the splatting canvas around the sensor (full-resolution pixels).
+    dither: amplitude in pixels of a fixed sub-pixel dither of the coordinates (0: off); dither_seed.
+    max_iter: L-BFGS iterations per level; ftol: its relative tolerance on the loss.
+    min_events: windows with fewer events are flagged ``too_few_events``.
+    search_range_px, search_steps: constant flows on a ``search_steps`` x ``search_steps`` grid
+        within +-``search_range_px`` pixels per window are scored on the first patch grid; the best
+        over the image starts the global flow, and each patch with at least ``search_min_events``
+        events starts from its own best if that scores ``search_min_gain`` (relative) better than the
+        global flow (``search_steps`` < 2 disables the search).
+    search_levels: further levels (indices into the levels; 1 is the first patch grid, always
+        searched) whose patches may switch to a searched flow: small objects show only on finer grids.
+    propagation_rounds: on every finer grid, rounds in which a patch may take a neighbour's flow
+        (0 disables it).
+    """
 
     patch_size: int = 16
     model: str = "constant"
+    coarse_patch_sizes: tuple[int, ...] = (64, 32)
+    level_scales: tuple[float, ...] = (0.25, 0.25, 0.5, 1.0)
+    max_events_coarse: int = 8000
+    smooth_weight: float = 0.01
+    smooth_eps: float = 0.05
+    tau_refs: tuple[float, ...] = (0.0, 1.0)
+    eps: float = 0.02
+    canvas_margin_px: int = 48
+    dither: float = 1.0
+    dither_seed: int = 0
+    max_iter: int = 25
+    ftol: float = 1e-6
     min_events: int = 100
+    search_range_px: float = 24.0
+    search_steps: int = 9
+    search_min_events: int = 100
+    search_min_gain: float = 0.02
+    search_levels: tuple[int, ...] = (2,)
+    propagation_rounds: int = 2
+
+    def __post_init__(self) -> None:
+        if self.model not in MODELS:
+            raise ValueError(f"unknown patch model {self.model!r}; use one of {MODELS}")
+        if self.patch_size < 1 or any(s < 1 for s in self.coarse_patch_sizes):
+            raise ValueError("patch sizes must be >= 1 pixel")
+        if len(self.level_scales) != len(self.coarse_patch_sizes) + 2:
+            raise ValueError(f"level_scales needs {len(self.coarse_patch_sizes) + 2} entries (global, "
+                             f"each coarse grid, final), got {len(self.level_scales)}")
+        if any(not (0 < s <= 1) for s in self.level_scales):
+            raise ValueError("level and search scales must be in (0, 1]")
+        if len(self.tau_refs) < 1:
+            raise ValueError("at least one reference time is needed")
+        if min(self.max_events_coarse, self.max_iter) < 1 or self.search_range_px < 0:
+            raise ValueError("max_events_coarse and max_iter must be >= 1, search_range_px >= 0")
+        if not (self.eps >= 0 and self.smooth_weight >= 0 and self.smooth_eps > 0 and self.dither >= 0):
+            raise ValueError("eps, smooth_weight and dither must be >= 0 and smooth_eps > 0")
+        if self.canvas_margin_px < 0:
+            raise ValueError("canvas_margin_px must be >= 0")
 
     def to_attrs(self) -> dict:
         """Flat dict of plain values, for HDF5 attributes."""
@@ -31,6 +123,9 @@ class FlowResult:
 
     flow_px_per_s: (2, H, W) float32 dense flow (dx, dy) in pixels per second.
     patch_flow_px_per_s: (2, gh, gw) float32 per-patch parameters in pixels per second.
+    loss_before / loss_after: the timestamp loss (smoothness excluded) at zero flow and at the
+        solution, full resolution, divided by the number of touched cells at zero flow.
+    iterations / evaluations: L-BFGS iterations and loss evaluations over all levels.
     """
 
     t0_s: float
@@ -44,14 +139,265 @@ class FlowResult:
     seconds: float
     status: str
     num_events: int
+    extras: dict = field(default_factory=dict)
+
+    def extra_arrays(self) -> dict:
+        """Per-window arrays beyond the dense flow (for the result file)."""
+        return dict(self.extras)
+
+
+@dataclass
+class _Level:
+    """One level's data: events in canvas coordinates of a downscaled image, and its loss."""
+
+    grid: PatchGrid
+    scale: float
+    loss: TimestampLoss
+    x: np.ndarray
+    y: np.ndarray
+    tau: np.ndarray
+    pol: np.ndarray
+    sampler: PatchSampler
+    z: float = 1.0
+
+    def time_loss(self, u: np.ndarray, v: np.ndarray, grad: bool = True):
+        """Loss / z (and gradient in full-resolution px per window) for full-resolution flows."""
+        s = self.scale
+        if not grad:
+            return self.loss(self.x, self.y, self.tau, self.pol, u * s, v * s, grad=False) / self.z
+        value, gu, gv = self.loss(self.x, self.y, self.tau, self.pol, u * s, v * s)
+        return value / self.z, gu * (s / self.z), gv * (s / self.z)
+
+
+class PatchFlowSolver:
+    """Reusable solver for one sensor size (keeps the loss workspaces between windows)."""
+
+    def __init__(self, sensor_size: tuple[int, int], config: PatchFlowConfig = PatchFlowConfig()) -> None:
+        self.shape = (int(sensor_size[0]), int(sensor_size[1]))
+        if self.shape[0] < 1 or self.shape[1] < 1:
+            raise ValueError(f"sensor size must be positive, got {sensor_size}")
+        self.config = config
+        self._losses: dict[tuple[int, int], TimestampLoss] = {}
+
+    def _loss(self, shape: tuple[int, int]) -> TimestampLoss:
+        if shape not in self._losses:
+            c = self.config
+            self._losses[shape] = TimestampLoss(shape, c.tau_refs, c.eps, normalize=False)
+        return self._losses[shape]
+
+    def _make_level(self, grid: PatchGrid, scale: float, x, y, tau, pol, max_events: int | None) -> _Level:
+        """Events (full-res coordinates) mapped onto the padded canvas of an image scaled by ``scale``."""
+        h, w = self.shape
+        n = x.shape[0]
+        stride = max(1, int(np.ceil(n / max_events))) if max_events else 1
+        sel = slice(None, None, stride)
+        m = self.config.canvas_margin_px
+        shape = (max(1, int(np.ceil((h + 2 * m) * scale))), max(1, int(np.ceil((w + 2 * m) * scale))))
+        # full-res pixel coordinate x -> canvas coordinate (x + m + 0.5) * scale - 0.5
+        xs = np.ascontiguousarray((x[sel] + m + 0.5) * scale - 0.5)
+        ys = np.ascontiguousarray((y[sel] + m + 0.5) * scale - 0.5)
+        level = _Level(grid, scale, self._loss(shape), xs, ys, np.ascontiguousarray(tau[sel]),
+                       np.ascontiguousarray(pol[sel]), grid.sampler(x[sel], y[sel]))
+        zero = np.zeros(xs.shape[0])
+        level.loss(level.x, level.y, level.tau, level.pol, zero, zero, grad=False)
+        level.z = max(1.0, float(level.loss.last_touched))
+        return level
+
+    def _objective(self, level: _Level, counter: list):
+        c = self.config
+        gshape = (2,) + level.grid.grid_shape
+        npatch = gshape[1] * gshape[2]
+
+        def fun(theta):
+            counter[0] += 1
+            params = theta.reshape(gshape)
+            u, v = level.sampler.flow(params)
+            loss, gu, gv = level.time_loss(u, v)
+            grad = level.sampler.vjp(gu, gv).ravel()
+            if c.smooth_weight > 0 and npatch > 1:
+                s, gs = charbonnier_smoothness(params, c.smooth_eps, c.smooth_weight / npatch)
+                loss += s
+                grad += gs.ravel()
+            return loss, grad
+
+        return fun
+
+    def _minimize(self, level: _Level, start: np.ndarray, counter: list):
+        c = self.config
+        res = minimize(self._objective(level, counter), start.ravel(), jac=True, method="L-BFGS-B",
+                       options={"maxiter": c.max_iter, "ftol": c.ftol, "gtol": 1e-10, "maxcor": 10})
+        return res.x.reshape((2,) + level.grid.grid_shape), float(res.fun), int(res.nit)
+
+    def _patch_scores(self, level: _Level, u: np.ndarray, v: np.ndarray, owner: np.ndarray) -> np.ndarray:
+        """Per-patch score of per-event flows ``u, v`` (full-res px per window) on ``level``.
+
+        The events are warped to the middle of the window; each cell's squared average timestamp is
+        shared among the events that landed in it, in proportion to their weights (an event's share
+        is the bilinear sample of ``T^2 / S1`` at its warped position), and a patch's score is the sum
+        of its events' shares. Scoring by where the events *come from*, not where they land, means a
+        flow cannot improve a patch's score by pushing its events into a neighbour's area.
+        """
+        s = level.scale
+        us, vs = u * s, v * s
+        s1, t_img = timestamp_images(level.x, level.y, level.tau, level.pol, us, vs, 0.5,
+                                     (level.loss.height, level.loss.width), self.config.eps)
+        share = np.divide(t_img ** 2, s1, out=np.zeros_like(s1), where=s1 > 0)
+        xw, yw = warp(level.x, level.y, level.tau, us, vs, 0.5)
+        gh, gw = level.grid.grid_shape
+        return np.bincount(owner, sample(share, xw, yw, level.pol), gh * gw)
+
+    @staticmethod
+    def _owner(level: _Level) -> np.ndarray:
+        """The patch each event belongs to (the largest weight of the patch model)."""
+        return level.sampler.idx[np.arange(level.x.shape[0]), np.argmax(level.sampler.wts, axis=1)]
+
+    def _propagate(self, level: _Level, params: np.ndarray, counter) -> np.ndarray:
+        """Let each patch take a 4-neighbour's flow where that scores better on its own events.
+
+        A coarser grid blurs motion boundaries: patches next to one start from a compromise flow,
+        often outside the basin of their true flow, which a neighbour across the old boundary holds.
+        Each round scores five fields (own flow; the left, right, upper, lower neighbour's) with
+        :meth:`_patch_scores` and keeps, per patch, the best (a change needs ``search_min_gain``).
+        """
+        c = self.config
+        gh, gw = level.grid.grid_shape
+        owner = self._owner(level)
+        p = params.copy()
+        for _ in range(c.propagation_rounds):
+            fields = [p]
+            for axis, shift in ((2, 1), (2, -1), (1, 1), (1, -1)):
+                q = np.roll(p, shift, axis=axis)
+                edge = [slice(None)] * 3
+                edge[axis] = 0 if shift == 1 else -1
+                q[tuple(edge)] = p[tuple(edge)]  # no wrap-around: border patches keep their own flow
+                fields.append(q)
+            scores = np.stack([self._patch_scores(level, *level.sampler.flow(f), owner) for f in fields])
+            counter[0] += len(fields)
+            best = np.argmin(scores, axis=0)
+            gain = scores[best, np.arange(gh * gw)] < scores[0] * (1.0 - c.search_min_gain)
+            choice = np.where(gain, best, 0)
+            if not choice.any():
+                break
+            stacked = np.stack([f.reshape(2, -1) for f in fields])  # (5, 2, P)
+            p = stacked[choice, :, np.arange(gh * gw)].T.reshape(p.shape)
+        return p
+
+    def _search(self, level: _Level, counter, flows: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Per-patch scores (:meth:`_patch_scores`) of constant flows: a grid of ``search_steps`` x
+        ``search_steps`` flows within +-``search_range_px`` unless ``flows`` (K, 2) are given.
+        Returns the flows (K, 2) and the scores (K, num_patches) (lower is better).
+        """
+        c = self.config
+        if flows is None:
+            offsets = np.linspace(-c.search_range_px, c.search_range_px, c.search_steps)
+            flows = np.array([(du, dv) for dv in offsets for du in offsets])
+        owner = self._owner(level)
+        ones = np.ones(level.x.shape[0])
+        scores = np.stack([self._patch_scores(level, ones * du, ones * dv, owner) for du, dv in flows])
+        counter[0] += flows.shape[0]
+        return flows, scores
+
+    def _switch(self, level: _Level, params: np.ndarray, flows: np.ndarray, scores: np.ndarray,
+                counter) -> np.ndarray:
+        """Per patch with at least ``search_min_events`` events, take the best searched flow where it
+        scores ``search_min_gain`` (relative) better than the patch's current flow."""
+        c = self.config
+        gh, gw = level.grid.grid_shape
+        owner = self._owner(level)
+        current = self._patch_scores(level, *level.sampler.flow(params), owner)
+        counter[0] += 1
+        best = np.argmin(scores, axis=0)
+        enough = np.bincount(owner, minlength=gh * gw) >= c.search_min_events
+        switch = enough & (scores[best, np.arange(gh * gw)] < current * (1.0 - c.search_min_gain))
+        out = params.reshape(2, gh * gw).copy()
+        out[:, switch] = flows[best[switch]].T
+        return out.reshape(params.shape)
+
+    def _start(self, levels: list[_Level], counter) -> tuple[np.ndarray, int]:
+        """Initial parameters of the first patch grid, and the iterations spent to find them.
+
+        The global flow is the searched flow that scores best over the whole image, refined by L-BFGS
+        at level 0 (and replaced by the refinement from zero flow where that is better: a window
+        without motion); then every patch of the first grid may switch to its own best searched flow
+        (:meth:`_switch`), so a scene with several motions is not pulled to their average.
+        """
+        c = self.config
+        first = levels[1] if len(levels) > 1 else levels[0]
+        if c.search_steps < 2:
+            glob, _, it = self._minimize(levels[0], np.zeros(2), counter)
+            return first.grid.resample_from(levels[0].grid, glob), it
+        flows, scores = self._search(first, counter)
+        glob, value, it = self._minimize(levels[0], flows[np.argmin(scores.sum(axis=1))], counter)
+        zero, zero_value, it0 = self._minimize(levels[0], np.zeros(2), counter)
+        if zero_value < value:
+            glob = zero
+        params = first.grid.resample_from(levels[0].grid, glob)
+        if len(levels) > 1:
+            params = self._switch(first, params, flows, scores, counter)
+        return params, it + it0
+
+    def solve(self, events: Events, t0_s: float, t1_s: float) -> FlowResult:
+        """Solve one window ``[t0_s, t1_s)`` of ``events`` (already sliced to the window)."""
+        start = time.perf_counter()
+        c = self.config
+        h, w = self.shape
+        final_grid = PatchGrid(self.shape, float(c.patch_size), c.model)
+        gh, gw = final_grid.grid_shape
+        n = len(events)
+        duration = float(t1_s) - float(t0_s)
+
+        def flagged(status: str) -> FlowResult:
+            return FlowResult(float(t0_s), float(t1_s), np.zeros((2, h, w), np.float32),
+                              np.zeros((2, gh, gw), np.float32), float("nan"), float("nan"), 0, 0,
+                              time.perf_counter() - start, status, n)
+
+        if not duration > 0 or (n > 1 and events.t[-1] <= events.t[0]):
+            return flagged("zero_duration")
+        if n < max(1, c.min_events):
+            return flagged("too_few_events")
+        if events.sensor_size is not None and tuple(events.sensor_size) != self.shape:
+            raise ValueError(f"events' sensor size {events.sensor_size} does not match the solver's {self.shape}")
+
+        tau = (events.t - float(t0_s)) / duration
+        x = events.x.astype(np.float64)
+        y = events.y.astype(np.float64)
+        if c.dither > 0:
+            rng = np.random.default_rng(c.dither_seed)
+            x = x + (rng.random(n) - 0.5) * c.dither
+            y = y + (rng.random(n) - 0.5) * c.dither
+        pol = (events.p <= 0).astype(np.int64)
+
+        sizes = [float(max(h, w))] + [float(s) for s in c.coarse_patch_sizes] + [float(c.patch_size)]
+        grids = [PatchGrid(self.shape, sizes[0], "constant")]
+        grids += [PatchGrid(self.shape, s, c.model) for s in sizes[1:]]
+        levels = [self._make_level(g, s, x, y, tau, pol, c.max_events_coarse if s < 1 else None)
+                  for g, s in zip(grids, c.level_scales)]
+        full = levels[-1]
+        zeros = np.zeros(full.x.shape[0])
+        loss_before = float(full.time_loss(zeros, zeros, grad=False))
+
+        counter = [0]
+        params, iterations = self._start(levels, counter)
+        for k in range(1, len(levels)):
+            level = levels[k]
+            if k > 1:
+                params = level.grid.resample_from(levels[k - 1].grid, params)
+                if k in c.search_levels and c.search_steps >= 2:
+                    params = self._switch(level, params, *self._search(level, counter), counter)
+                if c.propagation_rounds > 0:
+                    params = self._propagate(level, params, counter)
+            params, _, it = self._minimize(level, params, counter)
+            iterations += it
+
+        u, v = full.sampler.flow(params)
+        loss_after = float(full.time_loss(u, v, grad=False))
+        dense = final_grid.dense(params) / duration
+        return FlowResult(float(t0_s), float(t1_s), dense.astype(np.float32),
+                          (params / duration).astype(np.float32), loss_before, loss_after, iterations,
+                          counter[0], time.perf_counter() - start, "ok", n)
 
 
 def solve_patch_flow(events: Events, t0_s: float, t1_s: float, sensor_size: tuple[int, int],
                      config: PatchFlowConfig = PatchFlowConfig()) -> FlowResult:
-    """PLACEHOLDER until the solver lands: returns zero flow."""
-    start = time.perf_counter()
-    h, w = sensor_size
-    gh = -(-h // config.patch_size)
-    gw = -(-w // config.patch_size)
-    return FlowResult(float(t0_s), float(t1_s), np.zeros((2, h, w), np.float32), np.zeros((2, gh, gw), np.float32),
-                      0.0, 0.0, 0, 0, time.perf_counter() - start, "ok", len(events))
+    """Per-patch flow of one window (see the module docstring); returns a :class:`FlowResult`."""
+    return PatchFlowSolver(sensor_size, config).solve(events, t0_s, t1_s)

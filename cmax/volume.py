@@ -52,7 +52,10 @@ def _volume_kernel(x, y, t, p, t0, t1, num_bins, height, width, split_polarity, 
     n = x.shape[0]
     channels = 2 * num_bins if split_polarity else num_bins
     size = channels * height * width
-    scale = (num_bins - 1) / (t1 - t0) if t1 > t0 else 0.0
+    # t* = (B - 1) * ((t - t0) / (t1 - t0)): dividing first makes the last event's t* exactly B - 1
+    # (multiplying by a precomputed (B - 1) / (t1 - t0) can give B - 1 - 1e-15 and a sliver in bin B - 2)
+    duration = t1 - t0 if t1 > t0 else 1.0
+    last_bin = float(num_bins - 1) if t1 > t0 else 0.0
     bufs = np.zeros((num_threads, size), dtype=np.float64)
     chunk = (n + num_threads - 1) // num_threads
     for k in prange(num_threads):
@@ -60,7 +63,7 @@ def _volume_kernel(x, y, t, p, t0, t1, num_bins, height, width, split_polarity, 
         stop = min(n, start + chunk)
         buf = bufs[k]
         for i in range(start, stop):
-            tstar = (t[i] - t0) * scale
+            tstar = ((t[i] - t0) / duration) * last_bin
             if split_polarity:
                 off = 0 if p[i] > 0 else num_bins * height * width
                 _splat_volume_one(buf, off, float(x[i]), float(y[i]), tstar, 1.0, num_bins, height, width)

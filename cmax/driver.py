@@ -1,0 +1,528 @@
+"""Run any per-window solver over a sequence of windows: parallel, resumable, fault tolerant.
+
+A *solver* is any picklable callable ``solve(events, t0_s, t1_s, sensor_size) -> result`` (bind its
+settings with :func:`functools.partial`, e.g. ``partial(solve_patch_flow, config=cfg)``). The result
+must expose ``flow_px_per_s`` (2, H, W) [px/s], ``loss_before``, ``loss_after``, ``iterations``,
+``seconds`` and ``status``; ``num_events`` is optional. Any further per-window outputs are stored as
+extra arrays of the result file: those returned by a method ``extra_arrays() -> {name: array}`` when
+the result has one, otherwise every other field of a dataclass result holding an array or a number
+(so a rotation solver returning a dataclass with ``angular_velocity_rad_per_s`` (3,) needs nothing
+more). See :func:`result_to_record`.
+
+An *event source* gives a window's events by index range: ``sensor_size`` (H, W), ``num_events`` and
+``events(i0, i1) -> Events``. :class:`InMemorySource` wraps loaded events; ``eval.mvsec.MvsecData``
+reads a file lazily and pickles as its path, so worker processes read only their own windows. A
+source may have a ``close()`` method: it is called before worker processes are started, and the source
+must then reopen its file lazily (a file handle must not be shared across ``fork``).
+
+:func:`run_windows` processes the windows over ``jobs`` processes. Each finished window is written
+atomically as a small part file ``RESULT.h5.parts/<k>.npz``; when all are done the result file
+(:mod:`cmax.result_file`) is assembled from the parts into a temporary file and moved into place, and
+the parts are removed. An interrupted run keeps its parts; ``resume=True`` reuses them (and an existing
+complete result) after checking that they were made with the same windows and settings.
+
+Bad windows never stop a run; they are recorded with zero flow, NaN losses and a status:
+
+* ``zero_duration``: ``t1 <= t0``, or all the window's events share one timestamp;
+* ``too_few_events``: fewer than ``min_events`` events (checked before the events are read);
+* ``error: <ExceptionType>: <message>``: the solver raised (or returned something unusable).
+
+Input that is wrong for the whole run raises :class:`DriverError` (a ``ValueError``) with a clear
+message instead: window index ranges outside the source, a sensor size that differs from the
+source's, events that cannot be read or are not valid (NaN, unsorted, outside the sensor).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import multiprocessing
+import os
+import shutil
+import sys
+import tempfile
+import time
+import warnings
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+from tqdm import tqdm
+
+from .events import Events, EventsError
+from .result_file import ResultFileError, ResultWriter, WindowRecord, read_result, to_jsonable
+
+__all__ = [
+    "DriverError",
+    "EventSource",
+    "InMemorySource",
+    "RunReport",
+    "Window",
+    "parts_dir_for",
+    "result_to_record",
+    "run_windows",
+    "solve_window",
+    "windows_by_count",
+    "windows_by_time",
+]
+
+_STANDARD_FIELDS = ("t0_s", "t1_s", "flow_px_per_s", "loss_before", "loss_after", "iterations", "seconds",
+                    "status", "num_events")
+_STATUS_MAX_CHARS = 300
+
+
+class DriverError(ValueError):
+    """Input or files that make the whole run impossible (the message names the problem)."""
+
+
+@dataclass(frozen=True)
+class Window:
+    """One window: time span ``[t0_s, t1_s)`` [s] and the event index range ``e0:e1`` of the source."""
+
+    t0_s: float
+    t1_s: float
+    e0: int
+    e1: int
+
+
+class EventSource(Protocol):
+    """Where a worker gets a window's events (must pickle cheaply for process pools)."""
+
+    @property
+    def sensor_size(self) -> tuple[int, int]: ...
+
+    @property
+    def num_events(self) -> int: ...
+
+    def events(self, i0: int, i1: int) -> Events: ...
+
+
+class InMemorySource:
+    """An :class:`EventSource` over loaded :class:`~cmax.events.Events` (which need a sensor size)."""
+
+    def __init__(self, events: Events) -> None:
+        if not isinstance(events, Events):
+            raise DriverError(f"InMemorySource needs cmax.events.Events, got {type(events).__name__}")
+        if events.sensor_size is None:
+            raise DriverError("events have no sensor size; build them with sensor_size=(H, W)")
+        self._events = events
+
+    @property
+    def sensor_size(self) -> tuple[int, int]:
+        return self._events.sensor_size
+
+    @property
+    def num_events(self) -> int:
+        return len(self._events)
+
+    def events(self, i0: int, i1: int) -> Events:
+        return self._events.slice_index(i0, i1)
+
+
+def windows_by_time(events: Events, window_s: float) -> list[Window]:
+    """Consecutive windows ``[t_first + k w, t_first + (k+1) w)`` covering all events (w = window_s)."""
+    spans = events.windows_by_time(window_s)
+    if not spans:
+        return []
+    bounds = np.searchsorted(events.t, np.array([s for s, _ in spans] + [spans[-1][1]]), side="left")
+    return [Window(float(t0), float(t1), int(bounds[k]), int(bounds[k + 1]))
+            for k, (t0, t1) in enumerate(spans)]
+
+
+def windows_by_count(events: Events, count: int) -> list[Window]:
+    """Consecutive windows of ``count`` events (the last may be shorter).
+
+    The time span is ``[t of the first event, t of the last event]``: every event of the index range
+    belongs to the window (the index range, not the span, decides); a window whose events share one
+    timestamp has ``t1 == t0`` and is flagged ``zero_duration``.
+    """
+    return [Window(float(events.t[i0]), float(events.t[i1 - 1]), i0, i1)
+            for i0, i1 in events.windows_by_count(count)]
+
+
+def _one_line(text: str) -> str:
+    text = " ".join(str(text).split())
+    return text if len(text) <= _STATUS_MAX_CHARS else text[:_STATUS_MAX_CHARS - 3] + "..."
+
+
+def _extras_of(result) -> dict:
+    method = getattr(result, "extra_arrays", None)
+    if callable(method):
+        extras = dict(method())
+    elif dataclasses.is_dataclass(result):
+        extras = {}
+        for f in dataclasses.fields(result):
+            if f.name in _STANDARD_FIELDS:
+                continue
+            value = getattr(result, f.name)
+            if isinstance(value, (np.ndarray, np.generic, int, float)) and not isinstance(value, bool):
+                extras[f.name] = value
+    else:
+        extras = {}
+    out = {}
+    for name, value in extras.items():
+        arr = np.asarray(value)
+        if arr.dtype.kind not in "biuf":
+            raise TypeError(f"extra array {name!r} must be numeric, got dtype {arr.dtype}")
+        out[str(name)] = arr
+    return out
+
+
+def result_to_record(result, window: Window, sensor_size: tuple[int, int], num_events: int) -> WindowRecord:
+    """Turn a solver's result into a :class:`~cmax.result_file.WindowRecord` (checks the flow shape)."""
+    h, w = sensor_size
+    flow = np.asarray(result.flow_px_per_s, dtype=np.float32)
+    if flow.shape != (2, h, w):
+        raise ValueError(f"solver returned flow_px_per_s of shape {flow.shape}, expected (2, {h}, {w})")
+    status = str(result.status)
+    return WindowRecord(
+        t0_s=float(window.t0_s), t1_s=float(window.t1_s), flow_px_per_s=flow,
+        loss_before=float(result.loss_before), loss_after=float(result.loss_after),
+        seconds=float(result.seconds), iterations=int(result.iterations),
+        num_events=int(getattr(result, "num_events", num_events)), status=_one_line(status) or "ok",
+        event_i0=int(window.e0), event_i1=int(window.e1), extras=_extras_of(result))
+
+
+def _flagged(window: Window, sensor_size, status: str, num_events: int, seconds: float) -> WindowRecord:
+    h, w = sensor_size
+    return WindowRecord(float(window.t0_s), float(window.t1_s), np.zeros((2, h, w), np.float32),
+                        float("nan"), float("nan"), float(seconds), 0, int(num_events), status,
+                        int(window.e0), int(window.e1), {})
+
+
+def solve_window(solver: Callable, source: EventSource, window: Window, sensor_size: tuple[int, int],
+                 min_events: int = 1) -> WindowRecord:
+    """Solve one window (or flag it); see the module docstring for the statuses.
+
+    Raises:
+        DriverError: the window's events cannot be read or are invalid for the sensor size.
+    """
+    start = time.perf_counter()
+    n = int(window.e1) - int(window.e0)
+    if not window.t1_s > window.t0_s:
+        return _flagged(window, sensor_size, "zero_duration", n, time.perf_counter() - start)
+    if n < min_events:
+        return _flagged(window, sensor_size, "too_few_events", n, time.perf_counter() - start)
+    try:
+        events = source.events(window.e0, window.e1)
+        if events.sensor_size is None:
+            events = dataclasses.replace(events, sensor_size=tuple(sensor_size))
+    except (EventsError, OSError, ValueError) as exc:
+        raise DriverError(f"events [{window.e0}, {window.e1}) of window [{window.t0_s!r}, {window.t1_s!r}): "
+                          f"{exc}") from exc
+    if len(events) != n:
+        raise DriverError(f"window [{window.t0_s!r}, {window.t1_s!r}): asked for events [{window.e0}, "
+                          f"{window.e1}) but the source returned {len(events)} (it has {source.num_events})")
+    if tuple(events.sensor_size) != tuple(sensor_size):
+        raise DriverError(f"the source's events have sensor size {events.sensor_size}, the run uses "
+                          f"{tuple(sensor_size)}")
+    if events.t[-1] == events.t[0]:
+        return _flagged(window, sensor_size, "zero_duration", n, time.perf_counter() - start)
+    try:
+        result = solver(events, float(window.t0_s), float(window.t1_s), tuple(sensor_size))
+        return result_to_record(result, window, sensor_size, n)
+    except Exception as exc:  # a bad window never stops the run
+        status = _one_line(f"error: {type(exc).__name__}: {exc}")
+        return _flagged(window, sensor_size, status, n, time.perf_counter() - start)
+
+
+# -- part files ---------------------------------------------------------------------------------------
+
+def parts_dir_for(out: str | os.PathLike) -> Path:
+    """The folder of part files of a result ``out``: ``<out>.parts``."""
+    out = Path(out)
+    return out.with_name(out.name + ".parts")
+
+
+def _part_path(parts: Path, k: int) -> Path:
+    return parts / f"{k:07d}.npz"
+
+
+def _write_part(parts: Path, k: int, record: WindowRecord) -> None:
+    arrays = {name: np.asarray(getattr(record, name)) for name in
+              ("t0_s", "t1_s", "flow_px_per_s", "loss_before", "loss_after", "seconds", "iterations",
+               "num_events", "event_i0", "event_i1")}
+    arrays["status"] = np.asarray(record.status, dtype=np.str_)
+    for name, value in record.extras.items():
+        arrays[f"extra.{name}"] = np.asarray(value)
+    fd, tmp = tempfile.mkstemp(prefix=f".{k:07d}.", suffix=".tmp", dir=parts)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            np.savez_compressed(fh, **arrays)
+        os.replace(tmp, _part_path(parts, k))
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _read_part(path: Path) -> WindowRecord:
+    with np.load(path, allow_pickle=False) as z:
+        extras = {key[len("extra."):]: z[key] for key in z.files if key.startswith("extra.")}
+        return WindowRecord(
+            float(z["t0_s"]), float(z["t1_s"]), z["flow_px_per_s"], float(z["loss_before"]),
+            float(z["loss_after"]), float(z["seconds"]), int(z["iterations"]), int(z["num_events"]),
+            str(z["status"]), int(z["event_i0"]), int(z["event_i1"]), extras)
+
+
+def _valid_part(path: Path, window: Window, sensor_size) -> bool:
+    try:
+        rec = _read_part(path)
+    except Exception:
+        return False
+    return (rec.t0_s == window.t0_s and rec.t1_s == window.t1_s and rec.event_i0 == window.e0
+            and rec.event_i1 == window.e1 and rec.flow_px_per_s.shape == (2, *sensor_size))
+
+
+# -- workers --------------------------------------------------------------------------------------------
+
+class _Runner:
+    def __init__(self, solver, source, windows, sensor_size, min_events, parts: Path) -> None:
+        self.solver, self.source, self.windows = solver, source, windows
+        self.sensor_size, self.min_events, self.parts = sensor_size, min_events, parts
+
+    def __call__(self, k: int) -> tuple[int, str]:
+        record = solve_window(self.solver, self.source, self.windows[k], self.sensor_size, self.min_events)
+        _write_part(self.parts, k, record)
+        return k, record.status
+
+
+_WORKER_RUNNER: _Runner | None = None
+
+
+def _init_worker(runner: _Runner) -> None:
+    global _WORKER_RUNNER
+    _WORKER_RUNNER = runner
+
+
+def _work(k: int) -> tuple[int, str]:
+    return _WORKER_RUNNER(k)
+
+
+def _mp_context():
+    methods = multiprocessing.get_all_start_methods()
+    if sys.platform.startswith("linux") and "fork" in methods:
+        return multiprocessing.get_context("fork")
+    return multiprocessing.get_context("spawn")
+
+
+# -- the run --------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class RunReport:
+    """What :func:`run_windows` did: the result path, K, windows computed now and reused from before."""
+
+    path: Path
+    windows: int
+    computed: int
+    reused: int
+    wall_seconds: float
+
+
+def _as_windows(windows) -> list[Window]:
+    out = []
+    for i, w in enumerate(windows):
+        if not isinstance(w, Window):
+            try:
+                t0, t1, e0, e1 = w
+            except (TypeError, ValueError) as exc:
+                raise DriverError(f"window {i}: expected Window or (t0_s, t1_s, e0, e1), got {w!r}") from exc
+            w = Window(float(t0), float(t1), int(e0), int(e1))
+        out.append(w)
+    return out
+
+
+def _normalised(obj):
+    try:
+        return json.loads(json.dumps(to_jsonable(obj), sort_keys=True))
+    except ResultFileError as exc:
+        raise DriverError(f"attrs: {exc}") from exc
+
+
+def _differences(a, b, prefix: str = "") -> list[str]:
+    """Dotted keys where two settings dicts differ."""
+    if not (isinstance(a, dict) and isinstance(b, dict)):
+        return [] if a == b else [prefix or "(value)"]
+    out = []
+    for key in sorted(set(a) | set(b)):
+        name = f"{prefix}.{key}" if prefix else str(key)
+        if key not in a or key not in b:
+            out.append(name)
+        else:
+            out += _differences(a[key], b[key], name)
+    return out
+
+
+def _mismatch(old: dict, new: dict) -> str:
+    diff = _differences(old, new)
+    return ", ".join(diff[:6]) + (" ..." if len(diff) > 6 else "")
+
+
+def _manifest(windows: list[Window], sensor_size, attrs: dict) -> dict:
+    return {"sensor_size": list(sensor_size), "attrs": attrs,
+            "windows": [[w.t0_s, w.t1_s, w.e0, w.e1] for w in windows]}
+
+
+def run_windows(solver: Callable, source: EventSource, windows, out: str | os.PathLike, *, jobs: int = 1,
+                resume: bool = False, overwrite: bool = False, progress: bool = True, min_events: int = 1,
+                sensor_size: tuple[int, int] | None = None, attrs: dict | None = None,
+                keep_parts: bool = False) -> RunReport:
+    """Solve every window and write the result file ``out`` (see the module docstring).
+
+    Args:
+        solver: ``solve(events, t0_s, t1_s, sensor_size) -> result`` (picklable when ``jobs > 1`` and
+            the platform spawns processes).
+        source: an :class:`EventSource`.
+        windows: :class:`Window` objects or ``(t0_s, t1_s, e0, e1)`` tuples.
+        out: the result file (HDF5). Parts go to ``<out>.parts/``.
+        jobs: worker processes (1 = in this process).
+        resume: reuse finished parts / a finished result made with the same windows and settings.
+        overwrite: replace an existing result (and drop stale parts); otherwise an existing result or
+            parts folder is an error.
+        progress: show a tqdm progress bar (on stderr).
+        min_events: windows with fewer events are flagged ``too_few_events``.
+        sensor_size: (H, W); must equal ``source.sensor_size`` when given.
+        attrs: settings stored with the result (JSON-able; method, solver settings, source, windowing).
+        keep_parts: keep the part files after the result is written.
+
+    Returns:
+        a :class:`RunReport`.
+
+    Raises:
+        DriverError: bad arguments, windows outside the source, existing output without
+            resume/overwrite, parts or result made with other settings, unreadable/invalid events.
+    """
+    start = time.perf_counter()
+    out = Path(out)
+    if resume and overwrite:
+        raise DriverError("choose either resume or overwrite, not both")
+    jobs = int(jobs)
+    if jobs < 1:
+        raise DriverError(f"jobs must be >= 1, got {jobs}")
+    min_events = int(min_events)
+    if sensor_size is None:
+        sensor_size = source.sensor_size
+    sensor_size = (int(sensor_size[0]), int(sensor_size[1]))
+    if tuple(source.sensor_size) != sensor_size:
+        raise DriverError(f"sensor size {sensor_size[0]}x{sensor_size[1]} (H x W) does not match the input's "
+                          f"{source.sensor_size[0]}x{source.sensor_size[1]}")
+    windows = _as_windows(windows)
+    n_events = int(source.num_events)
+    for i, w in enumerate(windows):
+        if not (np.isfinite(w.t0_s) and np.isfinite(w.t1_s)):
+            raise DriverError(f"window {i}: times must be finite, got [{w.t0_s}, {w.t1_s})")
+        if not 0 <= w.e0 <= w.e1 <= n_events:
+            raise DriverError(f"window {i}: event range [{w.e0}, {w.e1}) is not inside the input's "
+                              f"{n_events} events")
+    attrs = _normalised(dict(attrs or {}))
+    manifest = _normalised(_manifest(windows, sensor_size, attrs))
+    parts = parts_dir_for(out)
+
+    if out.exists() and not overwrite:
+        if not resume:
+            raise DriverError(f"{out} exists; use resume to reuse it or overwrite to replace it")
+        try:
+            done = read_result(out, load_flow=False)
+        except ResultFileError as exc:
+            raise DriverError(f"{out} exists but cannot be read ({exc}); use overwrite") from exc
+        old = {"attrs": done.attrs, "sensor_size": list(done.sensor_size),
+               "windows": [[a, b] for a, b in zip(done.t0_s.tolist(), done.t1_s.tolist(), strict=True)]}
+        new = {"attrs": attrs, "sensor_size": list(sensor_size),
+               "windows": [[w.t0_s, w.t1_s] for w in windows]}
+        if old != new:
+            raise DriverError(f"{out} exists and was made with other windows or settings (differences: "
+                              f"{_mismatch(old, new)}); use overwrite")
+        if parts.exists() and not keep_parts:
+            shutil.rmtree(parts)
+        return RunReport(out, len(windows), 0, len(windows), time.perf_counter() - start)
+
+    manifest_path = parts / "manifest.json"
+    if parts.exists():
+        if overwrite:
+            shutil.rmtree(parts)
+        elif not resume:
+            raise DriverError(f"{parts} holds parts of an unfinished run; use resume to continue it or "
+                              "overwrite to start again")
+        else:
+            try:
+                old = json.loads(manifest_path.read_text())
+            except (OSError, ValueError) as exc:
+                raise DriverError(f"{manifest_path}: cannot read ({exc}); use overwrite") from exc
+            if old != manifest:
+                raise DriverError(f"{parts} holds parts made with other windows or settings (differences: "
+                                  f"{_mismatch(old, manifest)}); use overwrite")
+    if not parts.exists():
+        parts.mkdir(parents=True)
+        fd, tmp = tempfile.mkstemp(prefix=".manifest.", suffix=".tmp", dir=parts)
+        with os.fdopen(fd, "w") as fh:
+            json.dump(manifest, fh)
+        os.replace(tmp, manifest_path)
+
+    done_ks = set()
+    for k, w in enumerate(windows):
+        path = _part_path(parts, k)
+        if path.exists():
+            if _valid_part(path, w, sensor_size):
+                done_ks.add(k)
+            else:
+                warnings.warn(f"{path}: unreadable or for another window; solving window {k} again",
+                              stacklevel=2)
+                path.unlink()
+    todo = [k for k in range(len(windows)) if k not in done_ks]
+    runner = _Runner(solver, source, windows, sensor_size, min_events, parts)
+    close = getattr(source, "close", None)
+    if jobs > 1 and len(todo) > 1 and callable(close):
+        close()  # forked workers must open their own file handles (the source reopens lazily)
+
+    def bar():
+        return tqdm(total=len(windows), initial=len(done_ks), disable=not progress, desc="cmax solve",
+                    unit="window", file=sys.stderr, dynamic_ncols=True)
+
+    if jobs == 1 or len(todo) <= 1:
+        with bar() as progress_bar:
+            for k in todo:
+                runner(k)
+                progress_bar.update(1)
+    else:
+        # workers are started (forked) before the progress bar starts its monitor thread
+        executor = ProcessPoolExecutor(min(jobs, len(todo)), mp_context=_mp_context(),
+                                       initializer=_init_worker, initargs=(runner,))
+        try:
+            futures = [executor.submit(_work, k) for k in todo]
+            with bar() as progress_bar:
+                for future in as_completed(futures):
+                    future.result()
+                    progress_bar.update(1)
+        except BrokenProcessPool as exc:
+            raise DriverError(f"a worker process died ({exc}; out of memory?); the finished windows are "
+                              f"kept in {parts}, run again with resume to continue") from exc
+        finally:
+            executor.shutdown(wait=True, cancel_futures=True)
+
+    _assemble(out, parts, windows, sensor_size, attrs)
+    if not keep_parts:
+        shutil.rmtree(parts, ignore_errors=True)
+    return RunReport(out, len(windows), len(todo), len(done_ks), time.perf_counter() - start)
+
+
+def _assemble(out: Path, parts: Path, windows: list[Window], sensor_size, attrs: dict) -> None:
+    specs: dict = {}
+    for k in range(len(windows)):
+        with np.load(_part_path(parts, k), allow_pickle=False) as z:
+            for key in z.files:
+                if key.startswith("extra."):
+                    name, arr = key[len("extra."):], z[key]
+                    if name not in specs:
+                        specs[name] = (arr.shape, arr.dtype)
+                    elif specs[name][0] != arr.shape:
+                        raise DriverError(f"the solver returned extra array {name!r} with shape {arr.shape} "
+                                          f"in window {k} but {specs[name][0]} before; parts kept in {parts}")
+                    else:
+                        specs[name] = (arr.shape, np.result_type(specs[name][1], arr.dtype))
+    with ResultWriter(out, len(windows), sensor_size, attrs, specs) as writer:
+        for k in range(len(windows)):
+            writer.write(k, _read_part(_part_path(parts, k)))

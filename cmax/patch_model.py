@@ -1,0 +1,115 @@
+"""Patch-flow motion model: a grid of patches whose flows give every event's flow.
+
+A grid of ``gh x gw`` patches of ``patch_size`` pixels covers an (H, W) image (the last row/column
+of patches may stick out). Parameters are ``(2, gh, gw)``: the (dx, dy) flow of each patch.
+
+* ``constant``: an event takes the flow of the patch its (unwarped) position lies in.
+* ``bilinear``: an event's flow is the bilinear interpolation of the flows at the four patch centres
+  around it (centres at ``(j + 0.5) * patch_size - 0.5``; clamped at the border).
+
+Both maps are linear in the parameters, so the gradient is the transpose (``vjp``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["MODELS", "PatchGrid", "PatchSampler"]
+
+MODELS = ("constant", "bilinear")
+
+
+@dataclass(frozen=True)
+class PatchGrid:
+    """Grid geometry: ``shape`` (H, W) of the image, ``patch_size`` in pixels, ``model``."""
+
+    shape: tuple[int, int]
+    patch_size: float
+    model: str = "constant"
+
+    def __post_init__(self) -> None:
+        if self.model not in MODELS:
+            raise ValueError(f"unknown patch model {self.model!r}; use one of {MODELS}")
+        if not self.patch_size > 0:
+            raise ValueError(f"patch_size must be > 0, got {self.patch_size}")
+
+    @property
+    def grid_shape(self) -> tuple[int, int]:
+        h, w = self.shape
+        return max(1, int(np.ceil(h / self.patch_size))), max(1, int(np.ceil(w / self.patch_size)))
+
+    @property
+    def num_params(self) -> int:
+        gh, gw = self.grid_shape
+        return 2 * gh * gw
+
+    def _axis_weights(self, coord: np.ndarray, count: int):
+        """Index of the lower patch centre and the weight of the upper one, along one axis."""
+        c = (np.asarray(coord, dtype=np.float64) + 0.5) / self.patch_size - 0.5
+        c = np.clip(c, 0.0, count - 1.0)
+        i0 = np.minimum(np.floor(c).astype(np.int64), max(count - 2, 0))
+        f = c - i0 if count > 1 else np.zeros_like(c)
+        i1 = np.minimum(i0 + 1, count - 1)
+        return i0, i1, f
+
+    def sampler(self, x: np.ndarray, y: np.ndarray) -> PatchSampler:
+        """Precomputed map from parameters to per-point flow for the points (x, y)."""
+        gh, gw = self.grid_shape
+        if self.model == "constant":
+            px = np.clip(np.floor(np.asarray(x, np.float64) / self.patch_size).astype(np.int64), 0, gw - 1)
+            py = np.clip(np.floor(np.asarray(y, np.float64) / self.patch_size).astype(np.int64), 0, gh - 1)
+            idx = (py * gw + px)[:, None]
+            wts = np.ones((idx.shape[0], 1))
+        else:
+            x0, x1, fx = self._axis_weights(x, gw)
+            y0, y1, fy = self._axis_weights(y, gh)
+            idx = np.stack([y0 * gw + x0, y0 * gw + x1, y1 * gw + x0, y1 * gw + x1], axis=1)
+            wts = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], axis=1)
+        return PatchSampler(idx, wts, gh * gw)
+
+    def dense(self, params: np.ndarray) -> np.ndarray:
+        """The (2, H, W) field of the parameters at every pixel centre."""
+        h, w = self.shape
+        yy, xx = np.mgrid[0:h, 0:w]
+        out = self.sampler(xx.ravel(), yy.ravel()).flow(params)
+        return np.stack(out).reshape(2, h, w)
+
+    def resample_from(self, coarse: PatchGrid, coarse_params: np.ndarray) -> np.ndarray:
+        """Initial parameters on this grid from a coarser grid: its field at this grid's centres."""
+        gh, gw = self.grid_shape
+        cy = (np.arange(gh) + 0.5) * self.patch_size - 0.5
+        cx = (np.arange(gw) + 0.5) * self.patch_size - 0.5
+        h, w = self.shape
+        cy = np.clip(cy, 0, h - 1)
+        cx = np.clip(cx, 0, w - 1)
+        yy, xx = np.meshgrid(cy, cx, indexing="ij")
+        u, v = coarse.sampler(xx.ravel(), yy.ravel()).flow(coarse_params)
+        return np.stack([u, v]).reshape(2, gh, gw)
+
+
+@dataclass(frozen=True)
+class PatchSampler:
+    """Sparse linear map: per-point flow = sum_k wts[:, k] * params[:, idx[:, k]]."""
+
+    idx: np.ndarray  # (N, K) int64 flat patch indices
+    wts: np.ndarray  # (N, K) float64
+    num_patches: int
+
+    def flow(self, params: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        p = np.asarray(params, dtype=np.float64).reshape(2, self.num_patches)
+        if self.idx.shape[1] == 1:
+            i = self.idx[:, 0]
+            return p[0, i], p[1, i]
+        return (p[0, self.idx] * self.wts).sum(axis=1), (p[1, self.idx] * self.wts).sum(axis=1)
+
+    def vjp(self, grad_u: np.ndarray, grad_v: np.ndarray) -> np.ndarray:
+        """Gradient with respect to the (2, num_patches) parameters of sum(gu * u + gv * v)."""
+        n = self.num_patches
+        if self.idx.shape[1] == 1:
+            i = self.idx[:, 0]
+            return np.stack([np.bincount(i, grad_u, n), np.bincount(i, grad_v, n)])
+        flat = self.idx.ravel()
+        return np.stack([np.bincount(flat, (self.wts * grad_u[:, None]).ravel(), n),
+                         np.bincount(flat, (self.wts * grad_v[:, None]).ravel(), n)])

@@ -1,0 +1,409 @@
+"""The result file of a sequence solve (HDF5), shared by every solver: writer, reader, summary.
+
+One file holds K windows. Datasets (all first dimension K):
+
+=====================  =====================  ==========================================================
+key                    shape, dtype           meaning
+=====================  =====================  ==========================================================
+``t0_s``, ``t1_s``     (K,) float64           window start / end [s] (absolute, as the input's clock)
+``flow_px_per_s``      (K, 2, H, W) float32   dense flow (dx, dy) [px/s]; chunked per window, lzf
+``loss_before``        (K,) float64           the solver's loss at zero motion (NaN if not solved)
+``loss_after``         (K,) float64           the loss at the solution (NaN if not solved)
+``seconds``            (K,) float64           solver time for the window [s]
+``iterations``         (K,) int64             optimizer iterations
+``num_events``         (K,) int64             events in the window
+``status``             (K,) UTF-8 strings     ``ok``, or a short reason: ``too_few_events``,
+                                              ``zero_duration``, ``error: <Type>: <message>``, ...
+``event_i0/_i1``       (K,) int64             the window's event index range in the input (optional)
+any other dataset      (K, ...)               an extra per-window array of the solver (for example
+                                              ``patch_flow_px_per_s`` (K, 2, gh, gw) or
+                                              ``angular_velocity_rad_per_s`` (K, 3)); listed in the
+                                              ``extra_keys`` attribute
+=====================  =====================  ==========================================================
+
+Attributes: ``format = "cmax-result"``, ``format_version``, ``attrs_json`` (every setting: method name,
+solver settings, source file, windowing options, as JSON, read back exactly) and the same settings
+flattened into plain attributes (``solver.patch_size`` ...) for tools such as ``h5dump``.
+
+Files are written to a temporary file in the target folder and moved into place (``os.replace``), so
+a reader never sees a half-written result; :class:`ResultWriter` writes window by window, so a result
+larger than memory can be assembled.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+__all__ = [
+    "FORMAT_NAME",
+    "FORMAT_VERSION",
+    "REQUIRED_KEYS",
+    "ResultFileError",
+    "ResultWriter",
+    "SolveResult",
+    "WindowRecord",
+    "read_result",
+    "read_window_flow",
+    "summarize",
+    "to_jsonable",
+    "write_result",
+]
+
+FORMAT_NAME = "cmax-result"
+FORMAT_VERSION = 1
+
+_SCALAR_KEYS = {
+    "t0_s": np.float64, "t1_s": np.float64, "loss_before": np.float64, "loss_after": np.float64,
+    "seconds": np.float64, "iterations": np.int64, "num_events": np.int64,
+}
+_OPTIONAL_KEYS = {"event_i0": np.int64, "event_i1": np.int64}
+REQUIRED_KEYS = ("t0_s", "t1_s", "flow_px_per_s", "loss_before", "loss_after", "seconds", "iterations",
+                 "num_events", "status")
+_RESERVED = set(REQUIRED_KEYS) | set(_OPTIONAL_KEYS)
+
+
+class ResultFileError(ValueError):
+    """A result file (or data for one) that is missing a key or is inconsistent; names file and key."""
+
+
+@dataclass(frozen=True, eq=False)
+class WindowRecord:
+    """One window's row of a result file.
+
+    ``flow_px_per_s`` is (2, H, W) float32 [px/s]; ``extras`` maps names to per-window arrays of fixed
+    shape (the solver's extra outputs; see :func:`cmax.driver.result_to_record`).
+    """
+
+    t0_s: float
+    t1_s: float
+    flow_px_per_s: np.ndarray
+    loss_before: float
+    loss_after: float
+    seconds: float
+    iterations: int
+    num_events: int
+    status: str
+    event_i0: int = -1
+    event_i1: int = -1
+    extras: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True, eq=False)
+class SolveResult:
+    """A whole result file in memory (see the module docstring for shapes and units).
+
+    ``flow_px_per_s`` is None when read with ``load_flow=False``. ``status`` is a tuple of str.
+    """
+
+    t0_s: np.ndarray
+    t1_s: np.ndarray
+    flow_px_per_s: np.ndarray | None
+    loss_before: np.ndarray
+    loss_after: np.ndarray
+    seconds: np.ndarray
+    iterations: np.ndarray
+    num_events: np.ndarray
+    status: tuple
+    sensor_size: tuple[int, int]
+    event_i0: np.ndarray | None = None
+    event_i1: np.ndarray | None = None
+    extras: dict = field(default_factory=dict)
+    attrs: dict = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return int(self.t0_s.shape[0])
+
+    @property
+    def ok(self) -> np.ndarray:
+        """(K,) bool: windows whose status is ``ok``."""
+        return np.array([s == "ok" for s in self.status], dtype=bool)
+
+
+def to_jsonable(value):
+    """Settings as plain JSON values (dicts, lists, numbers, strings, None); numpy values and paths are
+    converted, tuples become lists. Anything else raises :class:`ResultFileError`."""
+    if isinstance(value, dict):
+        return {str(k): to_jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [to_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return to_jsonable(value.tolist())
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, Path):
+        return str(value)
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    raise ResultFileError(f"attribute value {value!r} ({type(value).__name__}) cannot be stored; "
+                          "use numbers, strings, lists or dicts of them")
+
+
+def _flatten(prefix: str, value, out: dict) -> None:
+    if isinstance(value, dict):
+        for k, v in value.items():
+            _flatten(f"{prefix}.{k}" if prefix else str(k), v, out)
+        return
+    if value is None:
+        out[prefix] = "None"
+    elif isinstance(value, list):
+        if all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value) and value:
+            out[prefix] = np.asarray(value)
+        else:
+            out[prefix] = json.dumps(value)
+    else:
+        out[prefix] = value
+
+
+class ResultWriter:
+    """Writes a result file window by window into a temporary file; :meth:`commit` moves it into place.
+
+    Args:
+        path: the final file.
+        num_windows: K.
+        sensor_size: (H, W) of the flow.
+        attrs: settings (JSON-able dict; nested dicts allowed), stored as described in the module doc.
+        extra_specs: ``{name: (shape, dtype)}`` of the extra per-window arrays (shape without K).
+        fill: ``{name: value}`` fill value of extras for windows that do not have them (default NaN for
+            floating dtypes, -1 for integers).
+
+    Use as a context manager: the file is committed when the block ends normally and the temporary
+    file removed when it raises.
+    """
+
+    def __init__(self, path: str | os.PathLike, num_windows: int, sensor_size: tuple[int, int],
+                 attrs: dict | None = None, extra_specs: dict | None = None,
+                 fill: dict | None = None) -> None:
+        self.path = Path(path)
+        k = int(num_windows)
+        if k < 0:
+            raise ResultFileError(f"number of windows must be >= 0, got {num_windows}")
+        h, w = int(sensor_size[0]), int(sensor_size[1])
+        if h < 1 or w < 1:
+            raise ResultFileError(f"sensor size must be positive (H, W), got {sensor_size}")
+        self.num_windows, self.sensor_size = k, (h, w)
+        self.attrs = to_jsonable(dict(attrs or {}))
+        self.extra_specs = {}
+        for name, (shape, dtype) in (extra_specs or {}).items():
+            if name in _RESERVED or "/" in name or not name:
+                raise ResultFileError(f"extra array name {name!r} is reserved or invalid")
+            self.extra_specs[name] = (tuple(int(s) for s in shape), np.dtype(dtype))
+        self._written = np.zeros(k, dtype=bool)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd, self._tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=self.path.parent)
+        os.close(fd)
+        try:
+            self._f = h5py.File(self._tmp, "w")
+            self._create(fill or {})
+        except BaseException:
+            self.abort()
+            raise
+
+    def _create(self, fill: dict) -> None:
+        f, k, (h, w) = self._f, self.num_windows, self.sensor_size
+        for name, dtype in {**_SCALAR_KEYS, **_OPTIONAL_KEYS}.items():
+            init = np.nan if np.dtype(dtype).kind == "f" else (-1 if name.startswith("event_") else 0)
+            f.create_dataset(name, data=np.full(k, init, dtype=dtype))
+        f.create_dataset("flow_px_per_s", shape=(k, 2, h, w), dtype=np.float32,
+                         chunks=(1, 2, h, w) if k else None, compression="lzf" if k else None,
+                         fillvalue=0.0)
+        f.create_dataset("status", shape=(k,), dtype=h5py.string_dtype("utf-8"))
+        for name, (shape, dtype) in self.extra_specs.items():
+            value = fill.get(name, np.nan if dtype.kind in "fc" else -1)
+            big = int(np.prod(shape)) >= 4096
+            f.create_dataset(name, shape=(k, *shape), dtype=dtype, fillvalue=value,
+                             chunks=(1, *shape) if big and k else None,
+                             compression="lzf" if big and k else None)
+        f.attrs["format"] = FORMAT_NAME
+        f.attrs["format_version"] = FORMAT_VERSION
+        f.attrs["attrs_json"] = json.dumps(self.attrs, sort_keys=True)
+        f.attrs["extra_keys"] = json.dumps(sorted(self.extra_specs))
+        flat: dict = {}
+        _flatten("", self.attrs, flat)
+        for key, value in flat.items():
+            if key in ("format", "format_version", "attrs_json", "extra_keys"):
+                raise ResultFileError(f"attribute name {key!r} is reserved")
+            f.attrs[key] = value
+
+    def write(self, k: int, record: WindowRecord) -> None:
+        """Store window ``k``."""
+        k = int(k)
+        if not 0 <= k < self.num_windows:
+            raise ResultFileError(f"window index {k} outside [0, {self.num_windows})")
+        flow = np.asarray(record.flow_px_per_s)
+        if flow.shape != (2, *self.sensor_size):
+            raise ResultFileError(f"window {k}: flow_px_per_s has shape {flow.shape}, expected "
+                                  f"(2, {self.sensor_size[0]}, {self.sensor_size[1]})")
+        f = self._f
+        for name in (*_SCALAR_KEYS, *_OPTIONAL_KEYS):
+            f[name][k] = getattr(record, name)
+        f["flow_px_per_s"][k] = flow.astype(np.float32, copy=False)
+        f["status"][k] = str(record.status)
+        unknown = set(record.extras) - set(self.extra_specs)
+        if unknown:
+            raise ResultFileError(f"window {k}: extra arrays {sorted(unknown)} were not declared")
+        for name, value in record.extras.items():
+            shape, dtype = self.extra_specs[name]
+            value = np.asarray(value)
+            if value.shape != shape:
+                raise ResultFileError(f"window {k}: extra array {name!r} has shape {value.shape}, "
+                                      f"expected {shape} (as the other windows)")
+            f[name][k] = value.astype(dtype, copy=False)
+        self._written[k] = True
+
+    def commit(self) -> Path:
+        """Close the temporary file and move it into place. Every window must have been written."""
+        if not self._written.all():
+            missing = np.flatnonzero(~self._written)
+            self.abort()
+            raise ResultFileError(f"{self.path}: windows {missing[:10].tolist()} were never written")
+        self._f.close()
+        os.replace(self._tmp, self.path)
+        self._tmp = None
+        return self.path
+
+    def abort(self) -> None:
+        """Drop the temporary file."""
+        f = getattr(self, "_f", None)
+        if f is not None and f.id.valid:
+            f.close()
+        if self._tmp is not None and os.path.exists(self._tmp):
+            os.unlink(self._tmp)
+        self._tmp = None
+
+    def __enter__(self) -> ResultWriter:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.commit()
+        else:
+            self.abort()
+
+
+def write_result(path: str | os.PathLike, result: SolveResult) -> Path:
+    """Write a whole in-memory :class:`SolveResult` (atomic)."""
+    if result.flow_px_per_s is None:
+        raise ResultFileError("write_result needs flow_px_per_s (read the result with load_flow=True)")
+    k = len(result)
+    specs = {n: (np.asarray(v).shape[1:], np.asarray(v).dtype) for n, v in result.extras.items()}
+    with ResultWriter(path, k, result.sensor_size, result.attrs, specs) as writer:
+        for i in range(k):
+            writer.write(i, WindowRecord(
+                float(result.t0_s[i]), float(result.t1_s[i]), result.flow_px_per_s[i],
+                float(result.loss_before[i]), float(result.loss_after[i]), float(result.seconds[i]),
+                int(result.iterations[i]), int(result.num_events[i]), result.status[i],
+                -1 if result.event_i0 is None else int(result.event_i0[i]),
+                -1 if result.event_i1 is None else int(result.event_i1[i]),
+                {n: np.asarray(v)[i] for n, v in result.extras.items()}))
+    return Path(path)
+
+
+def _open(path: Path) -> h5py.File:
+    if not path.exists():
+        raise ResultFileError(f"{path}: no such file")
+    try:
+        return h5py.File(path, "r")
+    except OSError as exc:
+        raise ResultFileError(f"{path}: cannot open as HDF5 (not HDF5, or truncated): {exc}") from exc
+
+
+def read_result(path: str | os.PathLike, load_flow: bool = True) -> SolveResult:
+    """Read and check a result file.
+
+    Args:
+        load_flow: also read ``flow_px_per_s`` (K, 2, H, W) into memory (else it is None; see
+            :func:`read_window_flow`).
+
+    Raises:
+        ResultFileError: not a readable HDF5 file, a missing key, or arrays whose first dimension is not
+            the same K (the message names the file and the key).
+    """
+    path = Path(path)
+    f = _open(path)
+    try:
+        with f:
+            missing = [key for key in REQUIRED_KEYS if not isinstance(f.get(key), h5py.Dataset)]
+            if missing:
+                raise ResultFileError(f"{path}: missing key(s) {missing} (has {sorted(f.keys())})")
+            k = int(f["t0_s"].shape[0]) if f["t0_s"].ndim == 1 else -1
+            if k < 0:
+                raise ResultFileError(f"{path}: t0_s must be 1-D, got shape {f['t0_s'].shape}")
+            flow_ds = f["flow_px_per_s"]
+            if flow_ds.ndim != 4 or flow_ds.shape[1] != 2 or flow_ds.shape[0] != k:
+                raise ResultFileError(f"{path}: flow_px_per_s has shape {flow_ds.shape}, expected "
+                                      f"({k}, 2, H, W) for K={k} windows")
+            cols = {}
+            for name, dtype in {**_SCALAR_KEYS, **_OPTIONAL_KEYS}.items():
+                ds = f.get(name)
+                if ds is None and name in _OPTIONAL_KEYS:
+                    cols[name] = None
+                    continue
+                if ds.shape != (k,):
+                    raise ResultFileError(f"{path}: {name} has shape {ds.shape}, expected ({k},) "
+                                          f"(inconsistent number of windows)")
+                cols[name] = np.asarray(ds[()], dtype=dtype)
+            if f["status"].shape != (k,):
+                raise ResultFileError(f"{path}: status has shape {f['status'].shape}, expected ({k},)")
+            status = tuple(str(s) for s in f["status"].asstr()[()]) if k else ()
+            attrs = json.loads(f.attrs["attrs_json"]) if "attrs_json" in f.attrs else {
+                key: (v.tolist() if isinstance(v, np.ndarray) else v) for key, v in f.attrs.items()}
+            extras = {}
+            for name, obj in f.items():
+                if name in _RESERVED or not isinstance(obj, h5py.Dataset):
+                    continue
+                if obj.ndim < 1 or obj.shape[0] != k:
+                    raise ResultFileError(f"{path}: extra array {name} has shape {obj.shape}, expected "
+                                          f"first dimension {k}")
+                extras[name] = np.asarray(obj[()])
+            try:
+                flow = np.asarray(flow_ds[()], dtype=np.float32) if load_flow else None
+            except OSError as exc:
+                raise ResultFileError(f"{path}: flow_px_per_s: cannot read ({exc})") from exc
+            return SolveResult(
+                cols["t0_s"], cols["t1_s"], flow, cols["loss_before"], cols["loss_after"], cols["seconds"],
+                cols["iterations"], cols["num_events"], status,
+                (int(flow_ds.shape[2]), int(flow_ds.shape[3])),
+                cols["event_i0"], cols["event_i1"], extras, attrs)
+    except OSError as exc:
+        raise ResultFileError(f"{path}: cannot read (truncated or corrupt): {exc}") from exc
+
+
+def read_window_flow(path: str | os.PathLike, k: int) -> np.ndarray:
+    """Flow of window ``k`` only, (2, H, W) float32 [px/s]."""
+    path = Path(path)
+    with _open(path) as f:
+        ds = f.get("flow_px_per_s")
+        if not isinstance(ds, h5py.Dataset):
+            raise ResultFileError(f"{path}: missing key 'flow_px_per_s'")
+        if not 0 <= int(k) < ds.shape[0]:
+            raise ResultFileError(f"{path}: window {k} outside [0, {ds.shape[0]})")
+        return np.asarray(ds[int(k)], dtype=np.float32)
+
+
+def summarize(result: SolveResult) -> dict:
+    """Counts and means of a result.
+
+    Returns a dict: ``windows`` K, ``ok`` and ``flagged`` counts, ``status_counts`` {status: count} of
+    the flagged windows (errors grouped as ``error``), ``mean_loss_reduction`` = mean over ok windows
+    with ``loss_before > 0`` of ``1 - loss_after / loss_before`` (NaN if none), ``mean_seconds`` per ok
+    window (NaN if none).
+    """
+    ok = result.ok
+    counts: dict = {}
+    for s in result.status:
+        if s != "ok":
+            key = "error" if s.startswith("error") else s
+            counts[key] = counts.get(key, 0) + 1
+    before, after = result.loss_before[ok], result.loss_after[ok]
+    valid = np.isfinite(before) & np.isfinite(after) & (before > 0)
+    reduction = float(np.mean(1.0 - after[valid] / before[valid])) if valid.any() else float("nan")
+    seconds = float(np.mean(result.seconds[ok])) if ok.any() else float("nan")
+    return {"windows": len(result), "ok": int(ok.sum()), "flagged": int((~ok).sum()),
+            "status_counts": counts, "mean_loss_reduction": reduction, "mean_seconds": seconds}

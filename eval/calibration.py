@@ -1,0 +1,704 @@
+"""MVSEC camera calibration: Kalibr camchain YAML, equidistant distortion, rectification maps and events.
+
+Conventions (MVSEC.md section 3):
+
+* Pixels: x = column, y = row. Normalised coordinates ``(x - cx) / fx``, ``(y - cy) / fy``.
+* Distortion: Kalibr ``equidistant`` (= OpenCV fisheye), 4 coefficients ``k1..k4``:
+  ``theta = atan(r)``, ``theta_d = theta (1 + k1 theta^2 + k2 theta^4 + k3 theta^6 + k4 theta^8)``,
+  distorted normalised point = ``(theta_d / r) * (xn, yn)``.
+* Rectification: a raw pixel maps to the rectified grid by undistorting, rotating by the
+  ``rectification_matrix`` R and projecting with the left 3x3 block of the ``projection_matrix`` P.
+  The right camera's ``P[0, 3] = -f * b`` gives the stereo baseline b in metres.
+* Rectification maps (``<scene>_{left,right}_{x,y}_map.txt``, H x W text) are *forward* maps:
+  the rectified position of raw pixel (x, y) is ``(map_x[y, x], map_y[y, x])`` (non-integer).
+* ``T_cn_cnm1`` (4 x 4): transform from camera n-1's coordinates into camera n's (Kalibr).
+
+PyYAML is not a dependency: :func:`read_camchain` parses the simple YAML subset Kalibr writes
+(nested mappings by indentation, block sequences ``- [...]``, flow lists, numbers and plain strings).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from cmax.events import Events
+
+__all__ = [
+    "CalibrationError",
+    "CameraCalibration",
+    "MVSEC_INDOOR_FLYING_LEFT",
+    "MVSEC_INDOOR_FLYING_RIGHT",
+    "MVSEC_INDOOR_FLYING_STEREO",
+    "MVSEC_OUTDOOR_DAY_LEFT",
+    "RectificationMaps",
+    "StereoCalibration",
+    "distort_equidistant",
+    "parse_simple_yaml",
+    "raw_to_rectified",
+    "read_camchain",
+    "read_rectification_maps",
+    "rectification_maps",
+    "rectified_to_raw",
+    "rectify_events",
+    "stereo_extrinsics_from_rectification",
+    "undistort_equidistant",
+    "write_camchain",
+    "write_rectification_maps",
+]
+
+
+class CalibrationError(ValueError):
+    """A calibration file or value that cannot be used as given (the message names file and key)."""
+
+
+# ------------------------------------------------------------------------------------- data classes
+
+def _matrix(name: str, value, shape: tuple[int, ...]) -> np.ndarray:
+    try:
+        arr = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise CalibrationError(f"{name}: expected a numeric array of shape {shape} ({exc})") from exc
+    if arr.shape != shape:
+        raise CalibrationError(f"{name}: expected shape {shape}, got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise CalibrationError(f"{name}: holds NaN/inf")
+    arr.setflags(write=False)
+    return arr
+
+
+@dataclass(frozen=True, eq=False)
+class CameraCalibration:
+    """One camera of a Kalibr camchain.
+
+    Attributes:
+        intrinsics: (fx, fy, cx, cy) in pixels.
+        distortion_model: "equidistant" (the only model supported).
+        distortion_coeffs: (4,) k1..k4.
+        resolution: (W, H) in pixels (Kalibr's order).
+        rectification_matrix: (3, 3) rotation from camera to rectified frame, or None if unknown.
+        projection_matrix: (3, 4) rectified projection, or None if unknown.
+        T_cn_cnm1: (4, 4) transform from the previous camera's frame into this one, or None (cam0).
+    """
+
+    intrinsics: tuple[float, float, float, float]
+    distortion_model: str
+    distortion_coeffs: np.ndarray
+    resolution: tuple[int, int]
+    rectification_matrix: np.ndarray | None
+    projection_matrix: np.ndarray | None
+    T_cn_cnm1: np.ndarray | None = None
+    extras: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        k = tuple(float(v) for v in np.asarray(self.intrinsics, dtype=np.float64).ravel())
+        if len(k) != 4 or not all(np.isfinite(k)) or k[0] <= 0 or k[1] <= 0:
+            raise CalibrationError(f"intrinsics: expected (fx, fy, cx, cy) with fx, fy > 0, got "
+                                   f"{self.intrinsics}")
+        object.__setattr__(self, "intrinsics", k)
+        if self.distortion_model != "equidistant":
+            raise CalibrationError(f"distortion_model: only 'equidistant' is supported, got "
+                                   f"{self.distortion_model!r}")
+        coeffs = _matrix("distortion_coeffs", self.distortion_coeffs, (4,))
+        object.__setattr__(self, "distortion_coeffs", coeffs)
+        res = tuple(int(v) for v in self.resolution)
+        if len(res) != 2 or res[0] < 1 or res[1] < 1:
+            raise CalibrationError(f"resolution: expected (W, H) positive, got {self.resolution}")
+        object.__setattr__(self, "resolution", res)
+        if self.rectification_matrix is not None:
+            object.__setattr__(self, "rectification_matrix",
+                               _matrix("rectification_matrix", self.rectification_matrix, (3, 3)))
+        if self.projection_matrix is not None:
+            object.__setattr__(self, "projection_matrix",
+                               _matrix("projection_matrix", self.projection_matrix, (3, 4)))
+        if self.T_cn_cnm1 is not None:
+            object.__setattr__(self, "T_cn_cnm1", _matrix("T_cn_cnm1", self.T_cn_cnm1, (4, 4)))
+
+    @property
+    def K(self) -> np.ndarray:
+        """(3, 3) camera matrix of the raw (distorted) camera."""
+        fx, fy, cx, cy = self.intrinsics
+        return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+    @property
+    def sensor_size(self) -> tuple[int, int]:
+        """(H, W)."""
+        return self.resolution[1], self.resolution[0]
+
+    @property
+    def rectified_intrinsics(self) -> tuple[float, float, float, float]:
+        """(f_x, f_y, c_x, c_y) of the rectified camera, from the projection matrix."""
+        p = self._require_rectification()[1]
+        return float(p[0, 0]), float(p[1, 1]), float(p[0, 2]), float(p[1, 2])
+
+    def _require_rectification(self) -> tuple[np.ndarray, np.ndarray]:
+        if self.rectification_matrix is None or self.projection_matrix is None:
+            raise CalibrationError("this calibration has no rectification_matrix / projection_matrix")
+        return self.rectification_matrix, self.projection_matrix
+
+
+@dataclass(frozen=True, eq=False)
+class StereoCalibration:
+    """Left (cam0) and right (cam1) cameras."""
+
+    left: CameraCalibration
+    right: CameraCalibration
+
+    @property
+    def baseline_m(self) -> float:
+        """Stereo baseline in metres: ``-P_right[0, 3] / P_right[0, 0]`` (since ``P[0, 3] = -f b``)."""
+        p = self.right._require_rectification()[1]
+        return float(-p[0, 3] / p[0, 0])
+
+
+# ------------------------------------------------------------------------ MVSEC calibration constants
+
+# indoor_flying, from the dataset's camchain (MVSEC.md section 3; R, right K/D from the same camchain).
+MVSEC_INDOOR_FLYING_LEFT = CameraCalibration(
+    intrinsics=(226.38018519795807, 226.15002947047415, 173.6470807871759, 133.73271487507847),
+    distortion_model="equidistant",
+    distortion_coeffs=np.array([-0.048031442223833355, 0.011330957517194437, -0.055378166304281135,
+                                0.021500973881459395]),
+    resolution=(346, 260),
+    rectification_matrix=np.array([
+        [0.999877311526236, 0.015019439766575743, -0.004447282784398257],
+        [-0.014996983873604017, 0.9998748347535599, 0.005040367172759556],
+        [0.004522429630305261, -0.004973052949604937, 0.9999774079320989]]),
+    projection_matrix=np.array([
+        [199.6530123165822, 0.0, 177.43276376280926, 0.0],
+        [0.0, 199.6530123165822, 126.81215684365904, 0.0],
+        [0.0, 0.0, 1.0, 0.0]]),
+)
+MVSEC_INDOOR_FLYING_RIGHT = CameraCalibration(
+    intrinsics=(226.0181418548734, 225.7869434267677, 174.5433576736815, 124.21627572590607),
+    distortion_model="equidistant",
+    distortion_coeffs=np.array([-0.04846669832871334, 0.010092844338123635, -0.04293073765014637,
+                                0.005194706897326005]),
+    resolution=(346, 260),
+    rectification_matrix=np.array([
+        [0.9999922706537476, 0.003931701344419404, -1.890238450965101e-05],
+        [-0.003931746704476347, 0.9999797362744968, -0.005006836150689904],
+        [-7.83382948021244e-07, 0.0050068717705076754, 0.9999874655386736]]),
+    projection_matrix=np.array([
+        [199.6530123165822, 0.0, 177.43276376280926, -19.941771812941038],
+        [0.0, 199.6530123165822, 126.81215684365904, 0.0],
+        [0.0, 0.0, 1.0, 0.0]]),
+    T_cn_cnm1=None,  # not among the values recorded here; see stereo_extrinsics_from_rectification
+)
+MVSEC_INDOOR_FLYING_STEREO = StereoCalibration(MVSEC_INDOOR_FLYING_LEFT, MVSEC_INDOOR_FLYING_RIGHT)
+# outdoor_day, left: intrinsics and distortion only (rectification: read the scene's camchain).
+MVSEC_OUTDOOR_DAY_LEFT = CameraCalibration(
+    intrinsics=(223.9940010790056, 223.61783486959376, 170.7684322973841, 128.18711828338436),
+    distortion_model="equidistant",
+    distortion_coeffs=np.array([-0.033904378348448685, -0.01537260902537579, -0.022284741346941413,
+                                0.0069204143687187645]),
+    resolution=(346, 260),
+    rectification_matrix=None,
+    projection_matrix=None,
+)
+
+
+# ---------------------------------------------------------------------------- equidistant distortion
+
+def _coeffs(k) -> np.ndarray:
+    k = np.asarray(k, dtype=np.float64).ravel()
+    if k.shape != (4,):
+        raise CalibrationError(f"equidistant distortion needs 4 coefficients k1..k4, got {k.shape[0]}")
+    return k
+
+
+def distort_equidistant(xn, yn, k) -> tuple[np.ndarray, np.ndarray]:
+    """Apply the equidistant (fisheye) model to normalised, undistorted coordinates.
+
+    Args:
+        xn, yn: arrays of normalised coordinates (same shape).
+        k: (4,) coefficients k1..k4.
+    Returns:
+        (xd, yd) distorted normalised coordinates, float64.
+    """
+    k = _coeffs(k)
+    xn = np.asarray(xn, dtype=np.float64)
+    yn = np.asarray(yn, dtype=np.float64)
+    r = np.hypot(xn, yn)
+    theta = np.arctan(r)
+    t2 = theta * theta
+    theta_d = theta * (1.0 + t2 * (k[0] + t2 * (k[1] + t2 * (k[2] + t2 * k[3]))))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        scale = np.where(r > 1e-12, theta_d / np.where(r > 1e-12, r, 1.0), 1.0)
+    return xn * scale, yn * scale
+
+
+def undistort_equidistant(xd, yd, k, *, iterations: int = 50,
+                          tol: float = 1e-14) -> tuple[np.ndarray, np.ndarray]:
+    """Invert :func:`distort_equidistant` by Newton's method on ``theta_d(theta)``.
+
+    Args:
+        xd, yd: distorted normalised coordinates.
+        k: (4,) coefficients k1..k4.
+        iterations: Newton steps at most; tol: stop when every step is below it (radians).
+    Returns:
+        (xn, yn) undistorted normalised coordinates, float64; NaN where the model cannot be inverted
+        (theta outside [0, pi/2) or a non-increasing distortion curve).
+    """
+    k = _coeffs(k)
+    xd = np.asarray(xd, dtype=np.float64)
+    yd = np.asarray(yd, dtype=np.float64)
+    theta_d = np.hypot(xd, yd)
+    theta = theta_d.copy()
+    for _ in range(int(iterations)):
+        t2 = theta * theta
+        g = theta * (1.0 + t2 * (k[0] + t2 * (k[1] + t2 * (k[2] + t2 * k[3])))) - theta_d
+        dg = 1.0 + t2 * (3 * k[0] + t2 * (5 * k[1] + t2 * (7 * k[2] + t2 * 9 * k[3])))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            step = g / dg
+        theta = theta - step
+        if np.all(~np.isfinite(step) | (np.abs(step) < tol)):
+            break
+    t2 = theta * theta
+    dg = 1.0 + t2 * (3 * k[0] + t2 * (5 * k[1] + t2 * (7 * k[2] + t2 * 9 * k[3])))
+    bad = ~np.isfinite(theta) | (theta < 0) | (theta >= np.pi / 2) | (dg <= 0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        scale = np.where(theta_d > 1e-12, np.tan(theta) / np.where(theta_d > 1e-12, theta_d, 1.0), 1.0)
+    scale = np.where(bad, np.nan, scale)
+    return xd * scale, yd * scale
+
+
+# ---------------------------------------------------------------------------------- rectification
+
+def raw_to_rectified(cal: CameraCalibration, x, y) -> tuple[np.ndarray, np.ndarray]:
+    """Rectified pixel coordinates of raw pixels (x, y): undistort, rotate by R, project by P[:, :3]."""
+    r, p = cal._require_rectification()
+    fx, fy, cx, cy = cal.intrinsics
+    xn, yn = undistort_equidistant((np.asarray(x, dtype=np.float64) - cx) / fx,
+                                   (np.asarray(y, dtype=np.float64) - cy) / fy, cal.distortion_coeffs)
+    ray = np.einsum("ij,j...->i...", p[:, :3] @ r, np.stack([xn, yn, np.ones_like(xn)]))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return ray[0] / ray[2], ray[1] / ray[2]
+
+
+def rectified_to_raw(cal: CameraCalibration, x, y) -> tuple[np.ndarray, np.ndarray]:
+    """Raw (distorted) pixel coordinates of rectified pixels (x, y): inverse of :func:`raw_to_rectified`."""
+    r, p = cal._require_rectification()
+    x = np.asarray(x, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    ray = np.einsum("ij,j...->i...", r.T @ np.linalg.inv(p[:, :3]), np.stack([x, y, np.ones_like(x)]))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        xn, yn = ray[0] / ray[2], ray[1] / ray[2]
+    behind = ray[2] <= 0
+    xd, yd = distort_equidistant(xn, yn, cal.distortion_coeffs)
+    fx, fy, cx, cy = cal.intrinsics
+    return np.where(behind, np.nan, fx * xd + cx), np.where(behind, np.nan, fy * yd + cy)
+
+
+def rectification_maps(cal: CameraCalibration) -> tuple[np.ndarray, np.ndarray]:
+    """Forward maps (map_x, map_y), each (H, W) float64: rectified position of every raw pixel centre."""
+    h, w = cal.sensor_size
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
+    return raw_to_rectified(cal, xs, ys)
+
+
+def stereo_extrinsics_from_rectification(left: CameraCalibration, right: CameraCalibration) -> np.ndarray:
+    """``T_right_left`` (4, 4), the Kalibr ``T_cn_cnm1`` of cam1, implied by R_L, R_R and P_right.
+
+    The rectified frames are parallel; the right one sits at ``inv(P_R[:, :3]) P_R[:, 3]`` in it, so
+    ``X_right = R_R^T (R_L X_left + inv(P_R[:, :3]) P_R[:, 3])``.
+    """
+    rl, _ = left._require_rectification()
+    rr, pr = right._require_rectification()
+    t_rect = np.linalg.solve(pr[:, :3], pr[:, 3])
+    out = np.eye(4)
+    out[:3, :3] = rr.T @ rl
+    out[:3, 3] = rr.T @ t_rect
+    return out
+
+
+def rectify_events(events: Events, map_x, map_y, *, drop_outside: bool = True) -> Events:
+    """Events with rectified (non-integer) coordinates ``x' = map_x[y, x]``, ``y' = map_y[y, x]``.
+
+    Args:
+        events: raw events on integer pixel centres inside the maps' (H, W).
+        map_x, map_y: (H, W) forward rectification maps (see :func:`read_rectification_maps`).
+        drop_outside: drop events whose rectified position lies outside the sensor (more than half a
+            pixel beyond the border) and keep ``sensor_size = (H, W)``; if False, keep every event and
+            return ``sensor_size = None``. Events whose map entry is NaN/inf are always dropped.
+    Returns:
+        New Events (same time order; polarity and time unchanged).
+    """
+    map_x = np.asarray(map_x, dtype=np.float64)
+    map_y = np.asarray(map_y, dtype=np.float64)
+    if map_x.ndim != 2 or map_x.shape != map_y.shape:
+        raise CalibrationError(f"rectification maps must both be (H, W), got {map_x.shape} and {map_y.shape}")
+    h, w = map_x.shape
+    if events.sensor_size is not None and tuple(events.sensor_size) != (h, w):
+        raise CalibrationError(f"events have sensor_size {events.sensor_size}, the maps are {(h, w)}")
+    xi = np.rint(events.x).astype(np.int64)
+    yi = np.rint(events.y).astype(np.int64)
+    if len(events) and (np.any(xi != events.x) or np.any(yi != events.y)):
+        raise CalibrationError("rectify_events needs raw events on integer pixel coordinates "
+                               "(these look rectified already)")
+    if len(events) and (xi.min() < 0 or yi.min() < 0 or xi.max() >= w or yi.max() >= h):
+        raise CalibrationError(f"event coordinates outside the maps' {h}x{w} grid")
+    xr = map_x[yi, xi]
+    yr = map_y[yi, xi]
+    keep = np.isfinite(xr) & np.isfinite(yr)
+    if drop_outside:
+        keep &= (xr >= -0.5) & (xr <= w - 0.5) & (yr >= -0.5) & (yr <= h - 0.5)
+    return Events(xr[keep].astype(np.float32), yr[keep].astype(np.float32), events.t[keep].copy(),
+                  events.p[keep].copy(), (h, w) if drop_outside else None)
+
+
+# ------------------------------------------------------------------------------- map text files
+
+@dataclass(frozen=True, eq=False)
+class RectificationMaps:
+    """Forward rectification maps, each (H, W) float64 (right ones None when the scene has none)."""
+
+    left_x: np.ndarray
+    left_y: np.ndarray
+    right_x: np.ndarray | None = None
+    right_y: np.ndarray | None = None
+
+
+def _map_path(folder, scene: str, side: str, axis: str) -> Path:
+    return Path(folder) / f"{scene}_{side}_{axis}_map.txt"
+
+
+def _read_map(path: Path) -> np.ndarray:
+    try:
+        arr = np.loadtxt(path, dtype=np.float64, ndmin=2)
+    except ValueError as exc:
+        raise CalibrationError(f"{path}: not a numeric text map ({exc})") from exc
+    return arr
+
+
+def read_rectification_maps(folder, scene: str, *,
+                            sensor_size: tuple[int, int] | None = None) -> RectificationMaps:
+    """Read ``<scene>_{left,right}_{x,y}_map.txt`` from ``folder`` (H x W whitespace-separated text).
+
+    The right maps are optional (both or neither). All maps must share one shape, and match
+    ``sensor_size`` (H, W) when given.
+    """
+    paths = {(s, a): _map_path(folder, scene, s, a) for s in ("left", "right") for a in ("x", "y")}
+    for axis in ("x", "y"):
+        if not paths[("left", axis)].is_file():
+            raise CalibrationError(f"{paths[('left', axis)]}: rectification map not found")
+    right_present = [paths[("right", a)].is_file() for a in ("x", "y")]
+    if any(right_present) and not all(right_present):
+        missing = paths[("right", "x" if not right_present[0] else "y")]
+        raise CalibrationError(f"{missing}: rectification map not found (its partner exists)")
+    maps = {key: _read_map(p) for key, p in paths.items() if p.is_file()}
+    shape = sensor_size if sensor_size is None else (int(sensor_size[0]), int(sensor_size[1]))
+    for key, arr in maps.items():
+        if shape is None:
+            shape = arr.shape
+        if arr.shape != shape:
+            raise CalibrationError(f"{paths[key]}: map has shape {arr.shape}, expected {shape}")
+    return RectificationMaps(maps[("left", "x")], maps[("left", "y")],
+                             maps.get(("right", "x")), maps.get(("right", "y")))
+
+
+def _write_text_atomic(path: Path, write) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            write(f)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_rectification_maps(folder, scene: str, left_x, left_y, right_x=None, right_y=None) -> list[Path]:
+    """Write the maps as ``<scene>_{left,right}_{x,y}_map.txt`` (each atomically; right ones optional)."""
+    arrays = {("left", "x"): left_x, ("left", "y"): left_y}
+    if (right_x is None) != (right_y is None):
+        raise CalibrationError("right_x and right_y must be given together")
+    if right_x is not None:
+        arrays[("right", "x")] = right_x
+        arrays[("right", "y")] = right_y
+    shapes = {np.asarray(a).shape for a in arrays.values()}
+    if len(shapes) != 1 or len(next(iter(shapes))) != 2:
+        raise CalibrationError(f"maps must all be (H, W) of one shape, got {sorted(shapes)}")
+    written = []
+    for (side, axis), arr in arrays.items():
+        path = _map_path(folder, scene, side, axis)
+        data = np.asarray(arr, dtype=np.float64)
+        _write_text_atomic(path, lambda f, data=data: np.savetxt(f, data, fmt="%.17g"))
+        written.append(path)
+    return written
+
+
+# ------------------------------------------------------------------------------- camchain YAML
+
+_NUMBER = re.compile(r"^[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$")
+
+
+def _scalar(text: str):
+    text = text.strip()
+    if len(text) >= 2 and text[0] == text[-1] and text[0] in "'\"":
+        return text[1:-1]
+    if re.fullmatch(r"[-+]?\d+", text):
+        return int(text)
+    if _NUMBER.match(text) or text.lower() in (".nan", ".inf", "-.inf", "+.inf"):
+        return float(text.replace(".nan", "nan").replace(".inf", "inf"))
+    if text in ("true", "True"):
+        return True
+    if text in ("false", "False"):
+        return False
+    if text in ("null", "~", ""):
+        return None
+    return text
+
+
+def _flow(text: str, where: str):
+    """Parse a flow list such as ``[1, [2, 3], x]``."""
+    pos = 0
+
+    def parse():
+        nonlocal pos
+        if text[pos] != "[":
+            raise CalibrationError(f"{where}: expected '[' in {text!r}")
+        pos += 1
+        items = []
+        token = ""
+        while pos < len(text):
+            c = text[pos]
+            if c == "[":
+                items.append(parse())
+                token = None
+                continue
+            if c in ",]":
+                if token is not None and token.strip():
+                    items.append(_scalar(token))
+                token = ""
+                pos += 1
+                if c == "]":
+                    return items
+                continue
+            if token is None:
+                if c.strip():
+                    raise CalibrationError(f"{where}: unexpected {c!r} after a nested list in {text!r}")
+            else:
+                token += c
+            pos += 1
+        raise CalibrationError(f"{where}: unterminated list {text!r}")
+
+    value = parse()
+    if text[pos:].strip():
+        raise CalibrationError(f"{where}: trailing text after list {text!r}")
+    return value
+
+
+def _value(text: str, where: str):
+    text = text.strip()
+    return _flow(text, where) if text.startswith("[") else _scalar(text)
+
+
+def _is_item(content: str) -> bool:
+    return content.startswith("- ") or content == "-"
+
+
+def parse_simple_yaml(text: str, source: str = "<yaml>"):
+    """Parse the YAML subset of Kalibr camchains into dicts, lists and scalars.
+
+    Supported: ``key: value`` mappings nested by indentation, ``key:`` followed by a more-indented
+    block or a block sequence (``- value``, possibly at the key's own indentation), flow lists
+    (possibly nested, possibly over several lines), numbers, booleans, null, plain and quoted strings,
+    ``#`` comments. Anything else raises :class:`CalibrationError` with the line number.
+    """
+    lines = []
+    pending = None
+    for number, raw in enumerate(text.splitlines(), 1):
+        line = raw.split(" #")[0] if "'" not in raw and '"' not in raw else raw
+        if line.lstrip().startswith("#") or not line.strip() or line.strip() == "---":
+            continue
+        if "\t" in line[: len(line) - len(line.lstrip())]:
+            raise CalibrationError(f"{source}:{number}: tabs in indentation")
+        if pending is not None:
+            pending[2] += " " + line.strip()
+            if pending[2].count("[") == pending[2].count("]"):
+                lines.append(tuple(pending))
+                pending = None
+            continue
+        entry = [number, len(line) - len(line.lstrip()), line.strip()]
+        if entry[2].count("[") > entry[2].count("]"):
+            pending = entry
+        else:
+            lines.append(tuple(entry))
+    if pending is not None:
+        raise CalibrationError(f"{source}:{pending[0]}: unterminated list")
+
+    def block(i: int, indent: int):
+        number, ind, content = lines[i]
+        if _is_item(content):
+            return sequence(i, ind)
+        return mapping(i, ind)
+
+    def sequence(i: int, indent: int):
+        out = []
+        while i < len(lines) and lines[i][1] == indent and _is_item(lines[i][2]):
+            number, _, content = lines[i]
+            item = content[1:].strip()
+            if re.match(r"^[^\[\]'\"]+:(\s|$)", item):
+                raise CalibrationError(f"{source}:{number}: mappings inside sequences are not supported")
+            out.append(_value(item, f"{source}:{number}"))
+            i += 1
+        return out, i
+
+    def mapping(i: int, indent: int):
+        out = {}
+        while i < len(lines) and lines[i][1] == indent:
+            number, _, content = lines[i]
+            if content.startswith("- "):
+                break
+            m = re.match(r"^([^:\[\]]+?)\s*:(\s+(.*))?$", content)
+            if not m:
+                raise CalibrationError(f"{source}:{number}: expected 'key: value', got {content!r}")
+            key, rest = m.group(1).strip(), (m.group(3) or "").strip()
+            if key in out:
+                raise CalibrationError(f"{source}:{number}: duplicate key {key!r}")
+            i += 1
+            if rest:
+                out[key] = _value(rest, f"{source}:{number}")
+            elif i < len(lines) and (lines[i][1] > indent
+                                     or (lines[i][1] == indent and _is_item(lines[i][2]))):
+                out[key], i = block(i, lines[i][1])
+            else:
+                out[key] = None
+        if i < len(lines) and lines[i][1] > indent:
+            raise CalibrationError(f"{source}:{lines[i][0]}: unexpected indentation")
+        return out, i
+
+    if not lines:
+        return {}
+    result, i = block(0, lines[0][1])
+    if i != len(lines):
+        raise CalibrationError(f"{source}:{lines[i][0]}: unexpected indentation or content")
+    return result
+
+
+def _camera_from_yaml(entry, cam: str, source: str) -> CameraCalibration:
+    if not isinstance(entry, dict):
+        raise CalibrationError(f"{source}: {cam} is not a mapping")
+    required = ("intrinsics", "distortion_coeffs", "resolution")
+    for key in required:
+        if key not in entry:
+            raise CalibrationError(f"{source}: missing key {cam}/{key}")
+    model = entry.get("distortion_model", "equidistant")
+    known = {"intrinsics", "distortion_coeffs", "distortion_model", "resolution", "rectification_matrix",
+             "projection_matrix", "T_cn_cnm1"}
+    try:
+        return CameraCalibration(
+            intrinsics=tuple(entry["intrinsics"]),
+            distortion_model=model,
+            distortion_coeffs=entry["distortion_coeffs"],
+            resolution=tuple(entry["resolution"]),
+            rectification_matrix=entry.get("rectification_matrix"),
+            projection_matrix=entry.get("projection_matrix"),
+            T_cn_cnm1=entry.get("T_cn_cnm1"),
+            extras={k: v for k, v in entry.items() if k not in known},
+        )
+    except (CalibrationError, TypeError, ValueError) as exc:
+        raise CalibrationError(f"{source}: {cam}: {exc}") from exc
+
+
+def read_camchain(yaml_path) -> StereoCalibration:
+    """Read a Kalibr camchain YAML (``camchain-imucam-<scene>.yaml``): cam0 = left, cam1 = right.
+
+    Per camera: intrinsics [fx, fy, cx, cy], distortion_model (equidistant), distortion_coeffs,
+    resolution [W, H], rectification_matrix (3x3), projection_matrix (3x4), T_cn_cnm1 (4x4, cam1).
+    Other keys (T_cam_imu, rostopic, ...) are kept in ``CameraCalibration.extras``.
+    """
+    path = Path(yaml_path)
+    if not path.is_file():
+        raise CalibrationError(f"{path}: camchain file not found")
+    data = parse_simple_yaml(path.read_text(), str(path))
+    if not isinstance(data, dict):
+        raise CalibrationError(f"{path}: top level is not a mapping")
+    for cam in ("cam0", "cam1"):
+        if cam not in data:
+            raise CalibrationError(f"{path}: missing key {cam}")
+    left = _camera_from_yaml(data["cam0"], "cam0", str(path))
+    right = _camera_from_yaml(data["cam1"], "cam1", str(path))
+    if left.resolution != right.resolution:
+        raise CalibrationError(f"{path}: mismatched resolution cam0 {left.resolution} vs cam1 "
+                               f"{right.resolution}")
+    return StereoCalibration(left, right)
+
+
+def _fmt(v) -> str:
+    if isinstance(v, (int, np.integer)) and not isinstance(v, bool):
+        return str(int(v))
+    return repr(float(v))
+
+
+def _yaml_scalar(v) -> str:
+    if v is None:
+        return "null"
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, np.integer, float, np.floating)):
+        return _fmt(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_yaml_scalar(x) for x in v) + "]"
+    text = str(v)
+    if _scalar(text) != text or any(c in text for c in ":#[],'\"") or text != text.strip():
+        if "'" not in text:
+            return f"'{text}'"
+        if '"' not in text:
+            return f'"{text}"'
+        raise CalibrationError(f"cannot write the string {text!r} (it holds both quote characters)")
+    return text
+
+
+def _yaml_camera(cam: CameraCalibration) -> list[str]:
+    out = []
+
+    def matrix(name, m):
+        out.append(f"  {name}:")
+        for row in np.asarray(m):
+            out.append("  - [" + ", ".join(_fmt(v) for v in row) + "]")
+
+    if cam.T_cn_cnm1 is not None:
+        matrix("T_cn_cnm1", cam.T_cn_cnm1)
+    extras = dict(cam.extras)
+    out.append(f"  camera_model: {_yaml_scalar(extras.pop('camera_model', 'pinhole'))}")
+    for key, value in extras.items():
+        if isinstance(value, (list, tuple)) and value and all(isinstance(r, (list, tuple)) for r in value):
+            out.append(f"  {key}:")
+            for row in value:
+                out.append("  - [" + ", ".join(_yaml_scalar(v) for v in row) + "]")
+        elif isinstance(value, (list, tuple)):
+            out.append(f"  {key}: [" + ", ".join(_yaml_scalar(v) for v in value) + "]")
+        elif isinstance(value, dict):
+            raise CalibrationError(f"extras[{key!r}]: nested mappings cannot be written")
+        else:
+            out.append(f"  {key}: {_yaml_scalar(value)}")
+    out.append("  distortion_coeffs: [" + ", ".join(_fmt(v) for v in cam.distortion_coeffs) + "]")
+    out.append(f"  distortion_model: {cam.distortion_model}")
+    out.append("  intrinsics: [" + ", ".join(_fmt(v) for v in cam.intrinsics) + "]")
+    if cam.rectification_matrix is not None:
+        matrix("rectification_matrix", cam.rectification_matrix)
+    if cam.projection_matrix is not None:
+        matrix("projection_matrix", cam.projection_matrix)
+    out.append(f"  resolution: [{cam.resolution[0]}, {cam.resolution[1]}]")
+    return out
+
+
+def write_camchain(yaml_path, stereo: StereoCalibration) -> Path:
+    """Write ``stereo`` as a Kalibr camchain YAML (cam0 = left, cam1 = right), atomically.
+
+    Floats are written with ``repr`` so that :func:`read_camchain` returns the same values exactly;
+    ``extras`` (T_cam_imu, rostopic, ...) are written back too (scalars, lists, lists of rows).
+    """
+    path = Path(yaml_path)
+    lines = ["cam0:"] + _yaml_camera(stereo.left) + ["cam1:"] + _yaml_camera(stereo.right)
+    _write_text_atomic(path, lambda f: f.write("\n".join(lines) + "\n"))
+    return path

@@ -1,0 +1,127 @@
+"""Before/after figure of a sequence solve: images of warped events at zero flow and at the solution.
+
+For a window ``[t0, t1)`` with solved dense flow ``F`` (2, H, W) [px/s], each event ``i`` is moved to
+the window start with the flow sampled at its rounded pixel (paper eq. 4 with ``t_ref = t0``):
+
+    x'_i = x_i - F_x(round(y_i), round(x_i)) (t_i - t0),   y'_i = y_i - F_y(...) (t_i - t0),
+
+and the points are splatted bilinearly (:func:`cmax.loss_kernels.splat`). At zero flow this is the plain
+event-count image; a good flow gives a sharper (higher variance) image. The panels show the region
+holding the bulk of the window's events (axes in sensor pixels); the variance in the titles is that of
+the whole image.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from cmax.events import Events
+from cmax.loss_kernels import splat
+from cmax.result_file import SolveResult
+
+__all__ = ["pick_windows", "save_solve_figure", "warped_event_image"]
+
+
+def warped_event_image(events: Events, flow_px_per_s: np.ndarray | None, t_ref_s: float,
+                       sensor_size: tuple[int, int]) -> np.ndarray:
+    """Image of warped events (H, W) float64: events moved to ``t_ref_s`` by the flow at their pixel.
+
+    ``flow_px_per_s`` (2, H, W) [px/s], or None for zero flow.
+    """
+    h, w = int(sensor_size[0]), int(sensor_size[1])
+    x = events.x.astype(np.float64)
+    y = events.y.astype(np.float64)
+    if flow_px_per_s is not None:
+        flow = np.asarray(flow_px_per_s)
+        if flow.shape != (2, h, w):
+            raise ValueError(f"flow must have shape (2, {h}, {w}), got {flow.shape}")
+        col = np.clip(np.rint(x).astype(np.int64), 0, w - 1)
+        row = np.clip(np.rint(y).astype(np.int64), 0, h - 1)
+        dt = events.t - float(t_ref_s)
+        x = x - flow[0, row, col] * dt
+        y = y - flow[1, row, col] * dt
+    return splat(x, y, (h, w))[0]
+
+
+def _crop(events: Events, sensor_size: tuple[int, int], margin: int = 12) -> tuple[slice, slice]:
+    """Rows and columns around the bulk (1st to 99th percentile) of the events, plus a margin."""
+    h, w = sensor_size
+    if len(events) == 0:
+        return slice(0, h), slice(0, w)
+    x0, x1 = np.percentile(events.x, [1, 99])
+    y0, y1 = np.percentile(events.y, [1, 99])
+    cols = slice(max(int(x0) - margin, 0), min(int(np.ceil(x1)) + margin + 1, w))
+    rows = slice(max(int(y0) - margin, 0), min(int(np.ceil(y1)) + margin + 1, h))
+    return rows, cols
+
+
+def pick_windows(result: SolveResult, count: int = 3) -> list[int]:
+    """Up to ``count`` window indices spread evenly over the ``ok`` windows (all windows if none is ok)."""
+    candidates = np.flatnonzero(result.ok)
+    if candidates.size == 0:
+        candidates = np.arange(len(result))
+    if candidates.size == 0:
+        return []
+    picks = np.unique(np.linspace(0, candidates.size - 1, min(count, candidates.size)).round().astype(int))
+    return [int(candidates[i]) for i in picks]
+
+
+def save_solve_figure(path: str | os.PathLike, source, result: SolveResult,
+                      windows: list[int] | None = None, count: int = 3) -> Path:
+    """Write a PNG with, per window, the image of warped events at zero flow (top) and solved (bottom).
+
+    Args:
+        path: the PNG (written atomically).
+        source: an event source (``events(i0, i1)``, as in :mod:`cmax.driver`) of the solved input.
+        result: the result, read with ``load_flow=True`` and holding ``event_i0``/``event_i1``.
+        windows: window indices to show (default: :func:`pick_windows`).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if result.flow_px_per_s is None or result.event_i0 is None or result.event_i1 is None:
+        raise ValueError("the figure needs the result's flow and event index ranges (event_i0/event_i1)")
+    windows = pick_windows(result, count) if windows is None else [int(k) for k in windows]
+    if not windows:
+        raise ValueError("the result has no windows to show")
+    h, w = result.sensor_size
+    fig, axes = plt.subplots(2, len(windows), figsize=(3.6 * len(windows), 5.6), squeeze=False)
+    for col, k in enumerate(windows):
+        events = source.events(int(result.event_i0[k]), int(result.event_i1[k]))
+        t0 = float(result.t0_s[k])
+        before = warped_event_image(events, None, t0, (h, w))
+        after = warped_event_image(events, result.flow_px_per_s[k], t0, (h, w))
+        vmax = max(float(np.percentile(before[before > 0], 99)) if np.any(before > 0) else 1.0, 1e-9)
+        rows, cols = _crop(events, (h, w))
+        for row, (img, label) in enumerate(((before, "zero flow"), (after, "solved flow"))):
+            ax = axes[row, col]
+            ax.imshow(img[rows, cols], cmap="gray", vmin=0, vmax=vmax, interpolation="nearest",
+                      extent=(cols.start - 0.5, cols.stop - 0.5, rows.stop - 0.5, rows.start - 0.5))
+            ax.set_xticks([])
+            ax.set_yticks([])
+            loss = result.loss_before[k] if row == 0 else result.loss_after[k]
+            ax.set_title(f"window {k}, {label}\nloss {loss:.4g}, variance {img.var():.3g}", fontsize=8)
+        axes[1, col].set_xlabel(f"{len(events)} events, {1e3 * (result.t1_s[k] - t0):.1f} ms, "
+                                f"status {result.status[k]}", fontsize=7)
+    fig.suptitle("Image of warped events: before / after the solve", fontsize=10)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fig.savefig(fh, format="png", dpi=110)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    finally:
+        plt.close(fig)
+    return path

@@ -1,0 +1,338 @@
+"""Flow, depth and egomotion metrics for MVSEC-style evaluation (MVSEC.md sections 4 and 5).
+
+Flow (per window): endpoint error ``EE = |pred - gt|`` in pixels over the pixels a
+:class:`eval.protocols.FlowProtocol` keeps; AEE = mean EE, "% outlier" per the protocol. A sequence
+figure is the mean over windows of the per-window figures (windows without pixels are skipped and
+counted).
+
+Depth (per frame): mean ``|gt - pred|`` in metres over pixels with finite ``0 < gt < threshold`` and at
+least one event, for thresholds 10/20/30 m; a sequence figure is the mean over frames.
+
+Egomotion: relative pose over a window ``T = inv(T_w_c(t0)) T_w_c(t1)``;
+ARPE = mean angle between predicted and GT translation directions, degrees;
+ARRE = mean ``||logm(R_pred^T R_gt)||`` in radians, where the norm is either ``"angle"`` (the rotation
+angle theta = |vee(logm R)|, the default) or ``"frobenius"`` (the matrix Frobenius norm of logm R,
+which equals sqrt(2) theta).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+
+import numpy as np
+
+from eval.protocols import FlowProtocol
+
+__all__ = [
+    "MetricsError",
+    "aggregate_depth_errors",
+    "aggregate_flow_errors",
+    "arpe_deg",
+    "arre_rad",
+    "depth_errors",
+    "endpoint_error",
+    "event_count_image",
+    "event_mask_image",
+    "flow_error",
+    "flow_eval_mask",
+    "pose_at",
+    "relative_pose",
+    "rotation_angle_rad",
+]
+
+
+class MetricsError(ValueError):
+    """Inputs a metric cannot be computed on (shapes, NaN predictions, degenerate vectors)."""
+
+
+# ------------------------------------------------------------------------------------------- flow
+
+def _flow_array(name: str, a) -> np.ndarray:
+    a = np.asarray(a, dtype=np.float64)
+    if a.ndim != 3 or a.shape[0] != 2:
+        raise MetricsError(f"{name}: expected flow of shape (2, H, W), got {a.shape}")
+    return a
+
+
+def endpoint_error(pred_px, gt_px) -> np.ndarray:
+    """(H, W) endpoint error ``sqrt((u - u_gt)^2 + (v - v_gt)^2)`` in pixels of two (2, H, W) flows."""
+    pred = _flow_array("pred_px", pred_px)
+    gt = _flow_array("gt_px", gt_px)
+    if pred.shape != gt.shape:
+        raise MetricsError(f"prediction {pred.shape} and GT {gt.shape} have different shapes")
+    return np.sqrt((pred[0] - gt[0]) ** 2 + (pred[1] - gt[1]) ** 2)
+
+
+def event_count_image(x, y, sensor_size: tuple[int, int]) -> np.ndarray:
+    """(H, W) int64 number of events per pixel; coordinates are rounded to the nearest pixel and events
+    outside the sensor are ignored."""
+    h, w = int(sensor_size[0]), int(sensor_size[1])
+    xi = np.rint(np.asarray(x, dtype=np.float64)).astype(np.int64)
+    yi = np.rint(np.asarray(y, dtype=np.float64)).astype(np.int64)
+    keep = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
+    return np.bincount(yi[keep] * w + xi[keep], minlength=h * w).reshape(h, w)
+
+
+def event_mask_image(event_count, mode: str) -> np.ndarray:
+    """(H, W) bool event mask: "any" (count > 0), "uint8" (EV-FlowNet's ``uint8(count * 255 / max) > 0``)
+    or "none" (all True)."""
+    count = np.asarray(event_count, dtype=np.float64)
+    if count.ndim != 2:
+        raise MetricsError(f"event count image must be (H, W), got {count.shape}")
+    if np.any(~np.isfinite(count)) or np.any(count < 0):
+        raise MetricsError("event count image must be finite and non-negative")
+    if mode == "any":
+        return count > 0
+    if mode == "none":
+        return np.ones(count.shape, dtype=bool)
+    if mode == "uint8":
+        peak = count.max() if count.size else 0.0
+        if peak <= 0:
+            return np.zeros(count.shape, dtype=bool)
+        return (count * 255.0 / peak).astype(np.uint8) > 0
+    raise MetricsError(f"unknown event mask mode {mode!r}")
+
+
+def flow_eval_mask(gt_px, event_count_image, protocol: FlowProtocol, outdoor: bool,
+                   gt_valid=None) -> np.ndarray:
+    """(H, W) bool mask of the pixels a protocol evaluates: region (crop, hood) & valid GT & events
+    (& ``gt_valid`` when ``protocol.use_gt_valid_mask`` and it is given)."""
+    gt = _flow_array("gt_px", gt_px)
+    h, w = gt.shape[1:]
+    count = np.asarray(event_count_image)
+    if count.shape != (h, w):
+        raise MetricsError(f"event count image {count.shape} does not match the flow's {(h, w)}")
+    finite = np.isfinite(gt[0]) & np.isfinite(gt[1])
+    with np.errstate(invalid="ignore"):
+        if protocol.valid_gt == "norm":
+            valid = finite & (np.hypot(gt[0], gt[1]) > 0)
+        else:
+            valid = finite & (gt[0] != 0) & (gt[1] != 0)
+    mask = protocol.region_mask((h, w), outdoor) & valid & event_mask_image(count, protocol.event_mask)
+    if protocol.use_gt_valid_mask and gt_valid is not None:
+        gv = np.asarray(gt_valid, dtype=bool)
+        if gv.shape != (h, w):
+            raise MetricsError(f"gt_valid mask {gv.shape} does not match the flow's {(h, w)}")
+        mask &= gv
+    return mask
+
+
+def flow_error(pred_px, gt_px, event_count_image, protocol: FlowProtocol, outdoor: bool,
+               gt_valid=None) -> dict:
+    """Errors of one window's predicted displacement against the GT displacement.
+
+    Args:
+        pred_px, gt_px: (2, H, W) displacement over the window in pixels (full frame).
+        event_count_image: (H, W) events per pixel in the window (see :func:`event_count_image`).
+        protocol: masks, crop and outlier rule (:mod:`eval.protocols`).
+        outdoor: drop the car hood rows.
+        gt_valid: optional (H, W) propagation mask (used when ``protocol.use_gt_valid_mask``).
+    Returns:
+        dict ``aee`` (px), ``outlier_pct`` (0..100), ``n_pixels``; aee and outlier_pct are NaN when no
+        pixel is evaluated.
+    Raises:
+        MetricsError: mismatched shapes, or a NaN/inf prediction on an evaluated pixel.
+    """
+    pred = _flow_array("pred_px", pred_px)
+    gt = _flow_array("gt_px", gt_px)
+    if pred.shape != gt.shape:
+        raise MetricsError(f"prediction {pred.shape} and GT {gt.shape} have different shapes")
+    mask = flow_eval_mask(gt, event_count_image, protocol, outdoor, gt_valid)
+    n = int(mask.sum())
+    if n == 0:
+        return {"aee": float("nan"), "outlier_pct": float("nan"), "n_pixels": 0}
+    p = pred[:, mask]
+    g = gt[:, mask]
+    if not np.all(np.isfinite(p)):
+        raise MetricsError(f"prediction holds NaN/inf at {int(np.sum(~np.isfinite(p).all(0)))} "
+                           f"evaluated pixel(s)")
+    ee = np.sqrt((p[0] - g[0]) ** 2 + (p[1] - g[1]) ** 2)
+    if protocol.outlier == "evflownet":
+        share_good = float(np.count_nonzero(ee < protocol.outlier_px)) / (n + protocol.outlier_eps)
+        outlier = 100.0 * (1.0 - share_good)
+    elif protocol.outlier == "ee_gt_3":
+        outlier = 100.0 * np.count_nonzero(ee > protocol.outlier_px) / n
+    else:
+        mag = np.sqrt(g[0] ** 2 + g[1] ** 2)
+        outlier = 100.0 * np.count_nonzero((ee > protocol.outlier_px) & (ee > protocol.outlier_rel * mag)) / n
+    return {"aee": float(ee.mean()), "outlier_pct": float(outlier), "n_pixels": n}
+
+
+def aggregate_flow_errors(per_window: Iterable[dict]) -> dict:
+    """Sequence figures: mean over windows of ``aee`` and ``outlier_pct`` (windows with
+    ``n_pixels == 0`` are skipped). Returns dict ``aee``, ``outlier_pct``, ``n_windows`` (used),
+    ``n_empty`` (skipped), ``n_pixels`` (total)."""
+    rows = list(per_window)
+    used = [r for r in rows if int(r["n_pixels"]) > 0]
+    if not used:
+        return {"aee": float("nan"), "outlier_pct": float("nan"), "n_windows": 0, "n_empty": len(rows),
+                "n_pixels": 0}
+    return {
+        "aee": float(np.mean([r["aee"] for r in used])),
+        "outlier_pct": float(np.mean([r["outlier_pct"] for r in used])),
+        "n_windows": len(used),
+        "n_empty": len(rows) - len(used),
+        "n_pixels": int(sum(int(r["n_pixels"]) for r in used)),
+    }
+
+
+# ------------------------------------------------------------------------------------------ depth
+
+def depth_errors(pred_m, gt_m, event_mask, thresholds: Sequence[float] = (10.0, 20.0, 30.0)) -> dict:
+    """Mean absolute depth error of one frame at each threshold.
+
+    Args:
+        pred_m: (H, W) predicted depth in metres.
+        gt_m: (H, W) GT depth in metres; NaN/inf mark missing GT (those pixels are skipped).
+        event_mask: (H, W) bool, or event counts (pixels with > 0 are kept).
+        thresholds: metres; a pixel counts at threshold c when ``0 < gt < c``.
+    Returns:
+        ``{c: {"error_m": mean |gt - pred| (NaN if no pixel), "n_pixels": n}}`` for each threshold c.
+    Raises:
+        MetricsError: mismatched shapes, or a non-finite prediction on a pixel that is evaluated.
+    """
+    pred = np.asarray(pred_m, dtype=np.float64)
+    gt = np.asarray(gt_m, dtype=np.float64)
+    ev = np.asarray(event_mask)
+    if pred.ndim != 2 or pred.shape != gt.shape or ev.shape != gt.shape:
+        raise MetricsError(f"depth prediction {pred.shape}, GT {gt.shape} and event mask {ev.shape} "
+                           "must all be the same (H, W)")
+    ev = ev > 0 if ev.dtype != np.bool_ else ev
+    out = {}
+    with np.errstate(invalid="ignore"):
+        base = np.isfinite(gt) & (gt > 0) & ev
+    for c in thresholds:
+        c = float(c)
+        if not c > 0:
+            raise MetricsError(f"depth thresholds must be positive, got {c}")
+        mask = base & (gt < c)
+        n = int(mask.sum())
+        if n and not np.all(np.isfinite(pred[mask])):
+            raise MetricsError(f"depth prediction holds NaN/inf at {int(np.sum(~np.isfinite(pred[mask])))} "
+                               f"evaluated pixel(s) (threshold {c} m)")
+        err = float(np.abs(gt[mask] - pred[mask]).mean()) if n else float("nan")
+        out[c] = {"error_m": err, "n_pixels": n}
+    return out
+
+
+def aggregate_depth_errors(per_frame: Iterable[dict]) -> dict:
+    """Mean over frames of :func:`depth_errors` results, per threshold (frames without pixels skipped):
+    ``{c: {"error_m", "n_frames", "n_empty"}}``."""
+    frames = list(per_frame)
+    out: dict = {}
+    for frame in frames:
+        for c in frame:
+            out.setdefault(c, [])
+    for c in out:
+        used = [f[c]["error_m"] for f in frames if c in f and f[c]["n_pixels"] > 0]
+        out[c] = {"error_m": float(np.mean(used)) if used else float("nan"), "n_frames": len(used),
+                  "n_empty": len(frames) - len(used)}
+    return out
+
+
+# -------------------------------------------------------------------------------------- egomotion
+
+def _poses(name: str, T) -> np.ndarray:
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape[-2:] != (4, 4):
+        raise MetricsError(f"{name}: expected (..., 4, 4) homogeneous transforms, got {T.shape}")
+    if not np.all(np.isfinite(T)):
+        raise MetricsError(f"{name}: holds NaN/inf")
+    if not np.allclose(T[..., 3, :], [0.0, 0.0, 0.0, 1.0]):
+        raise MetricsError(f"{name}: last row must be [0, 0, 0, 1]")
+    return T
+
+
+def relative_pose(T_w_c0, T_w_c1) -> np.ndarray:
+    """``inv(T_w_c0) @ T_w_c1`` (..., 4, 4): camera pose at t1 in the camera frame at t0."""
+    a = _poses("T_w_c0", T_w_c0)
+    b = _poses("T_w_c1", T_w_c1)
+    r = a[..., :3, :3]
+    t = a[..., :3, 3]
+    inv_a = np.zeros_like(a)
+    inv_a[..., :3, :3] = np.swapaxes(r, -1, -2)
+    inv_a[..., :3, 3] = -np.einsum("...ji,...j->...i", r, t)
+    inv_a[..., 3, 3] = 1.0
+    return inv_a @ b
+
+
+def rotation_angle_rad(R) -> np.ndarray:
+    """Rotation angle theta in [0, pi] of (..., 3, 3) rotation matrices, by
+    ``atan2(|vee(R - R^T)| / 2, (trace R - 1) / 2)`` (accurate for small and large angles)."""
+    R = np.asarray(R, dtype=np.float64)
+    if R.shape[-2:] != (3, 3):
+        raise MetricsError(f"expected (..., 3, 3) rotation matrices, got {R.shape}")
+    s = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
+    sin = 0.5 * np.linalg.norm(s, axis=-1)
+    cos = 0.5 * (np.trace(R, axis1=-2, axis2=-1) - 1.0)
+    return np.arctan2(sin, cos)
+
+
+def arre_rad(R_pred, R_gt, norm: str = "angle") -> float:
+    """Average relative rotation error ``mean ||logm(R_pred^T R_gt)||`` in radians.
+
+    Args:
+        R_pred, R_gt: (3, 3) or (N, 3, 3) rotations of the relative poses.
+        norm: "angle" (theta, the rotation angle of ``R_pred^T R_gt``) or "frobenius"
+            (``||logm||_F = sqrt(2) theta``).
+    """
+    rp = np.asarray(R_pred, dtype=np.float64)
+    rg = np.asarray(R_gt, dtype=np.float64)
+    if rp.shape != rg.shape or rp.shape[-2:] != (3, 3) or rp.ndim not in (2, 3):
+        raise MetricsError(f"rotations must be matching (3, 3) or (N, 3, 3), got {rp.shape} and {rg.shape}")
+    theta = rotation_angle_rad(np.swapaxes(rp, -1, -2) @ rg)
+    if norm == "angle":
+        return float(np.mean(theta))
+    if norm == "frobenius":
+        return float(np.mean(np.sqrt(2.0) * theta))
+    raise MetricsError(f"unknown ARRE norm {norm!r}; use 'angle' or 'frobenius'")
+
+
+def arpe_deg(t_pred, t_gt) -> float:
+    """Average relative pose (translation direction) error in degrees:
+    ``mean arccos(t_pred . t_gt / (|t_pred| |t_gt|))`` over (3,) or (N, 3) translations.
+
+    Raises:
+        MetricsError: a zero-length translation (its direction is undefined).
+    """
+    a = np.asarray(t_pred, dtype=np.float64)
+    b = np.asarray(t_gt, dtype=np.float64)
+    if a.shape != b.shape or a.shape[-1] != 3 or a.ndim not in (1, 2):
+        raise MetricsError(f"translations must be matching (3,) or (N, 3), got {a.shape} and {b.shape}")
+    na = np.linalg.norm(a, axis=-1)
+    nb = np.linalg.norm(b, axis=-1)
+    if np.any(na == 0) or np.any(nb == 0):
+        raise MetricsError(f"ARPE is undefined for zero translations ({int(np.sum(na == 0))} predicted, "
+                           f"{int(np.sum(nb == 0))} GT)")
+    cos = np.clip(np.sum(a * b, axis=-1) / (na * nb), -1.0, 1.0)
+    return float(np.degrees(np.mean(np.arccos(cos))))
+
+
+def pose_at(pose_ts, poses, t_s) -> np.ndarray:
+    """``T_world_cam`` (4, 4) at time ``t_s`` by linear interpolation of the translation and spherical
+    linear interpolation of the rotation between the two neighbouring poses.
+
+    Args:
+        pose_ts: (P,) seconds, strictly increasing; poses: (P, 4, 4).
+        t_s: query time inside ``[pose_ts[0], pose_ts[-1]]``.
+    """
+    from scipy.spatial.transform import Rotation, Slerp
+
+    ts = np.asarray(pose_ts, dtype=np.float64)
+    T = _poses("poses", poses)
+    if T.ndim != 3 or ts.shape != (T.shape[0],) or ts.shape[0] < 1:
+        raise MetricsError(f"pose_ts {ts.shape} and poses {T.shape} do not match")
+    t = float(t_s)
+    if not ts[0] <= t <= ts[-1]:
+        raise MetricsError(f"time {t!r} is outside the poses' range [{ts[0]!r}, {ts[-1]!r}]")
+    if ts.shape[0] > 1 and np.any(np.diff(ts) <= 0):
+        raise MetricsError("pose timestamps must be strictly increasing")
+    i = int(np.searchsorted(ts, t, side="right")) - 1
+    if i >= ts.shape[0] - 1:
+        return T[-1].copy()
+    a = (t - ts[i]) / (ts[i + 1] - ts[i])
+    slerp = Slerp([0.0, 1.0], Rotation.from_matrix(T[i:i + 2, :3, :3]))
+    out = np.eye(4)
+    out[:3, :3] = slerp([a]).as_matrix()[0]
+    out[:3, 3] = (1 - a) * T[i, :3, 3] + a * T[i + 1, :3, 3]
+    return out

@@ -1,0 +1,470 @@
+"""The simulator driver: scene + trajectory -> events, frames and exact GT in MVSEC layout.
+
+Timeline (relative time ``t`` in seconds, absolute = ``t_start_s + t``):
+
+* Events: the time axis is cut into chunks of ``chunk_s``; each chunk is split into ``n`` equal render
+  steps, ``n`` chosen so that the image motion over a step (the 99th percentile over a pixel
+  subsample of the 3-D points seen at the chunk start, projected with the chunk end pose) is at most
+  ``max_px_per_step`` (n <= ``max_steps_per_chunk``). Both cameras are rendered at every step and
+  :class:`~.dvs.DvsPixels` turns consecutive renders into events (log intensity linear in time
+  between renders). A flashing light is sub-stepped analytically inside a render step: at the pixels
+  that see a flashing surface, the flicker-free log intensity and the flicker amplitude are
+  interpolated linearly and ``A sin(2 pi flash_hz t)`` is added at sub-steps fine enough that the
+  flicker changes the log intensity by at most ``max_log_per_step`` (default: the contrast threshold)
+  per sub-step. Noise is added per chunk; events are sorted by time (stable) and times are rounded
+  to ``time_resolution_s``.
+* Frames (``image_raw``) at ``frame_rate_hz`` from t = 0: ``uint8(round(255 exp(L)))``.
+* GT at ``gt_rate_hz`` from t = 0 (left camera): depth (NaN where no surface), pose ``T_world_cam``
+  (odometry = pose: the simulator's odometry is exact), and ``flow_dist[i]`` = exact displacement of
+  the point seen at each pixel at ``ts[i]`` projected with the pose at ``ts[i+1]`` (the last one uses
+  the pose one GT period later).
+
+The cameras are already rectified (no distortion): the calibration folder holds identity
+rectification maps (``map_x[y, x] = x``), and a camchain with zero equidistant distortion, identity
+rectification matrices and the projection ``P = [f 0 cx -f b*; 0 f cy 0; 0 0 1 0]`` (b* = baseline on
+the right camera).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from .camera import (
+    MVSEC_BASELINE_M,
+    PinholeCamera,
+    StereoRig,
+    flow_from_depth,
+    invert_pose,
+)
+from .dvs import DvsPixels, noise_events
+from .renderer import render
+from .scenes import Scene, add_flashing_lights, driving_street, indoor_room, rotation_room
+from .trajectories import (
+    Trajectory,
+    driving_trajectory,
+    indoor_trajectory,
+    rotation_trajectory,
+)
+
+__all__ = [
+    "SCENES",
+    "SimConfig",
+    "SimResult",
+    "build_scene",
+    "list_scenes",
+    "run_simulation",
+    "simulate",
+    "write_result",
+]
+
+#: Scene names and one-line descriptions.
+SCENES = {
+    "indoor_flying": "textured box room with boxes and panels, smooth 6-DoF flight (indoor_flying-like)",
+    "outdoor_driving": "forward driving along a road: ground, facades, cars and poles at 2-200 m",
+    "rotation": "pure rotation in front of textured walls and boxes",
+    "flashing": "indoor_flying plus lamp panels flashing at 120 Hz (periodic events at the lamp pixels)",
+}
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Simulator settings (all have defaults; units in the names).
+
+    Camera: ``camera_scale`` scales MVSEC's 346 x 260 DAVIS geometry (f, c scaled along), ``baseline_m``.
+    Motion: ``speed_scale`` (indoor / rotation trajectories), ``driving_speed_mps``.
+    Sensor: ``contrast_threshold`` (log units), ``threshold_sigma`` (per-pixel std, log units),
+    ``refractory_s``, ``noise_rate_hz`` (background events per pixel per second), ``hot_pixel_fraction``
+    and ``hot_pixel_rate_hz``, ``time_resolution_s`` (event time rounding; 0 = none).
+    Rendering: ``max_px_per_step``, ``max_log_per_step`` (None = contrast threshold), ``chunk_s``,
+    ``max_steps_per_chunk``.
+    Outputs: ``frame_rate_hz``, ``gt_rate_hz``, ``t_start_s`` (absolute time of t = 0),
+    ``right_frames`` (write right grayscale frames), ``flow_frame0_quirk`` (copy GT flow frame 1 into
+    frame 0, as MVSEC's files do).
+    Flashing: ``flash_hz``, ``flash_amp_log`` (lamp log-intensity amplitude), ``flash_global_amp_log``
+    (amplitude added to every pixel), ``num_lamps``.
+    ``progress``: show a tqdm progress bar.
+    """
+
+    camera_scale: float = 1.0
+    baseline_m: float = MVSEC_BASELINE_M
+    speed_scale: float = 1.0
+    driving_speed_mps: float = 8.0
+    contrast_threshold: float = 0.25
+    threshold_sigma: float = 0.03
+    refractory_s: float = 1e-4
+    noise_rate_hz: float = 0.1
+    hot_pixel_fraction: float = 1e-4
+    hot_pixel_rate_hz: float = 50.0
+    time_resolution_s: float = 1e-6
+    max_px_per_step: float = 0.5
+    max_log_per_step: float | None = None
+    chunk_s: float = 0.005
+    max_steps_per_chunk: int = 64
+    frame_rate_hz: float = 32.0
+    gt_rate_hz: float = 20.0
+    t_start_s: float = 1000.0
+    right_frames: bool = True
+    flow_frame0_quirk: bool = False
+    flash_hz: float = 120.0
+    flash_amp_log: float = 0.35
+    flash_global_amp_log: float = 0.0
+    num_lamps: int = 3
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        positive = ["camera_scale", "baseline_m", "speed_scale", "driving_speed_mps", "contrast_threshold",
+                    "max_px_per_step", "chunk_s", "frame_rate_hz", "gt_rate_hz", "flash_hz"]
+        for name in positive:
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
+                raise ValueError(f"SimConfig.{name} must be a finite number > 0, got {v!r}")
+        nonneg = ["threshold_sigma", "refractory_s", "noise_rate_hz", "hot_pixel_fraction",
+                  "hot_pixel_rate_hz", "time_resolution_s", "flash_amp_log", "flash_global_amp_log"]
+        for name in nonneg:
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
+                raise ValueError(f"SimConfig.{name} must be a finite number >= 0, got {v!r}")
+        if self.hot_pixel_fraction > 1:
+            raise ValueError("SimConfig.hot_pixel_fraction must be <= 1")
+        if self.max_log_per_step is not None and not (self.max_log_per_step > 0):
+            raise ValueError("SimConfig.max_log_per_step must be > 0 or None")
+        if int(self.max_steps_per_chunk) < 1:
+            raise ValueError("SimConfig.max_steps_per_chunk must be >= 1")
+        if int(self.num_lamps) < 1:
+            raise ValueError("SimConfig.num_lamps must be >= 1")
+        if not np.isfinite(self.t_start_s) or abs(self.t_start_s) > 1e8:
+            raise ValueError("SimConfig.t_start_s must be finite and |t| <= 1e8 s (float64 microseconds)")
+
+    @property
+    def camera(self) -> PinholeCamera:
+        cam = PinholeCamera()
+        return cam if self.camera_scale == 1.0 else cam.scaled(self.camera_scale)
+
+    @property
+    def rig(self) -> StereoRig:
+        return StereoRig(self.camera, self.baseline_m)
+
+
+@dataclass
+class SimResult:
+    """In-memory simulation output (times absolute, seconds).
+
+    Attributes:
+        events: {"left": (N, 4) float64 [x, y, t, p], "right": ...}, sorted by time.
+        frames, frame_ts: {"left": (M, H, W) uint8, ...} and (M,) float64.
+        gt_ts: (F,) float64. depth: (F, H, W) float32 metres (NaN = none). pose: (F, 4, 4) T_world_cam.
+        flow_dist: (F, 2, H, W) float64 pixels.
+        scene, trajectory, config, rig: what produced it. render_steps: number of render steps.
+    """
+
+    events: dict
+    frames: dict
+    frame_ts: np.ndarray
+    gt_ts: np.ndarray
+    depth: np.ndarray
+    pose: np.ndarray
+    flow_dist: np.ndarray
+    scene: Scene
+    trajectory: Trajectory
+    config: SimConfig
+    rig: StereoRig
+    render_steps: int = 0
+    info: dict = field(default_factory=dict)
+
+
+def list_scenes() -> list[str]:
+    """Names accepted by :func:`simulate`."""
+    return list(SCENES)
+
+
+def _rngs(seed: int):
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    ss = np.random.SeedSequence(int(seed))
+    names = ["scene", "trajectory", "left", "right"]
+    return {n: np.random.default_rng(s) for n, s in zip(names, ss.spawn(len(names)), strict=True)}
+
+
+def build_scene(scene: str, duration_s: float, seed: int = 0,
+                config: SimConfig | None = None) -> tuple[Scene, Trajectory]:
+    """The scene geometry and the left camera's trajectory for ``scene`` (deterministic per seed)."""
+    config = config or SimConfig()
+    if scene not in SCENES:
+        raise ValueError(f"unknown scene {scene!r}; choose one of {list_scenes()}")
+    r = _rngs(seed)
+    if scene in ("indoor_flying", "flashing"):
+        b = indoor_room(r["scene"])
+        if scene == "flashing":
+            add_flashing_lights(b, r["scene"], config.flash_amp_log, int(config.num_lamps))
+        traj = indoor_trajectory(r["trajectory"], config.speed_scale)
+        glob = config.flash_global_amp_log if scene == "flashing" else 0.0
+        return b.build(config.flash_hz, glob), traj
+    if scene == "outdoor_driving":
+        length = config.driving_speed_mps * (duration_s + 1.0) + 120.0
+        b = driving_street(r["scene"], length)
+        return b.build(), driving_trajectory(r["trajectory"], config.driving_speed_mps)
+    b = rotation_room(r["scene"])
+    return b.build(), rotation_trajectory(r["trajectory"], config.speed_scale)
+
+
+def _max_motion_px(camera: PinholeCamera, depth: np.ndarray, T0: np.ndarray, T1: np.ndarray,
+                   stride: int = 6, percentile: float = 99.0) -> float:
+    """Large displacement (pixels; the ``percentile`` of a pixel subsample's 3-D points) between poses."""
+    Z = depth[::stride, ::stride]
+    yy, xx = np.mgrid[0:camera.height:stride, 0:camera.width:stride].astype(np.float64)
+    ok = np.isfinite(Z)
+    if not ok.any():
+        # no surface: rotation bound from the relative rotation angle
+        R = (invert_pose(T1) @ T0)[:3, :3]
+        ang = np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))
+        return float(ang * camera.f * 2)
+    Z, xx, yy = Z[ok], xx[ok], yy[ok]
+    P = np.stack([(xx - camera.cx) / camera.f * Z, (yy - camera.cy) / camera.f * Z, Z], axis=1)
+    T = invert_pose(T1) @ T0
+    Q = P @ T[:3, :3].T + T[:3, 3]
+    z = np.maximum(Q[:, 2], 0.05)
+    d = np.hypot(camera.f * Q[:, 0] / z + camera.cx - xx, camera.f * Q[:, 1] / z + camera.cy - yy)
+    return float(np.percentile(d, percentile))
+
+
+def _to_uint8(L: np.ndarray) -> np.ndarray:
+    return np.clip(np.round(255.0 * np.exp(L)), 0, 255).astype(np.uint8)
+
+
+def run_simulation(scene: str, duration_s: float = 4.0, seed: int = 0,
+                   config: SimConfig | None = None) -> SimResult:
+    """Simulate ``duration_s`` seconds of ``scene`` in memory (see the module doc for the timeline)."""
+    config = config or SimConfig()
+    if not (isinstance(duration_s, (int, float)) and np.isfinite(duration_s) and duration_s > 0):
+        raise ValueError(f"duration_s must be a finite number > 0, got {duration_s!r}")
+    duration_s = float(duration_s)
+    sc, traj = build_scene(scene, duration_s, seed, config)
+    rngs = _rngs(seed)
+    rig = config.rig
+    cam = rig.camera
+    H, W = cam.shape
+    t_start = float(config.t_start_s)
+
+    def poses(t):
+        Tl = traj.pose(t)
+        return Tl, rig.right_pose(Tl)
+
+    # ---- sensor state
+    omega = 2.0 * np.pi * sc.flash_hz
+    L_new = {s: np.empty((H, W)) for s in ("left", "right")}
+    A_new = {s: np.empty((H, W)) for s in ("left", "right")}
+    Z_buf = np.empty((H, W))
+    base_prev, A_prev, L_prev = {}, {}, {}
+    Tl, Tr = poses(0.0)
+    for side, T in (("left", Tl), ("right", Tr)):
+        render(sc, cam, T, 0.0, out_L=L_new[side], out_Z=Z_buf, out_A=A_new[side])
+        if side == "left":
+            depth_prev = Z_buf.copy()
+        L_prev[side] = L_new[side].copy()
+        A_prev[side] = A_new[side].copy()
+        base_prev[side] = L_prev[side] - A_prev[side] * np.sin(omega * 0.0)
+    pix, hot = {}, {}
+    for side in ("left", "right"):
+        rng = rngs[side]
+        pix[side] = DvsPixels.create(L_prev[side], rng, config.contrast_threshold, config.threshold_sigma,
+                                     config.refractory_s)
+        n_hot = int(round(config.hot_pixel_fraction * H * W))
+        hot[side] = np.sort(rng.choice(H * W, n_hot, replace=False)) if n_hot else np.zeros(0, np.int64)
+    max_log = config.max_log_per_step or config.contrast_threshold
+    flash_rate = omega * sc.max_flash_amp  # max |dL/dt| of the flicker
+
+    def advance(side: str, t0: float, t1: float, buf: list) -> None:
+        """Events of one camera over a render step [t0, t1] (the flicker is sub-stepped analytically)."""
+        Ln, An = L_new[side], A_new[side]
+        if flash_rate == 0:
+            buf.append(pix[side].step(L_prev[side], Ln, t0, t1))
+            L_prev[side][:] = Ln
+            return
+        base_new = Ln - An * np.sin(omega * t1)
+        n_f = int(np.ceil(flash_rate * (t1 - t0) / max_log - 1e-9)) if flash_rate > 0 else 1
+        flashing = np.flatnonzero((A_prev[side] != 0) | (An != 0)) if n_f > 1 else np.zeros(0, np.int64)
+        if flashing.size == 0:
+            buf.append(pix[side].step(L_prev[side], Ln, t0, t1))
+        else:
+            mask = np.ones(H * W, bool)
+            mask[flashing] = False
+            still = np.flatnonzero(mask)
+            buf.append(pix[side].step(L_prev[side].ravel()[still], Ln.ravel()[still], t0, t1, still))
+            b0, b1 = base_prev[side].ravel()[flashing], base_new.ravel()[flashing]
+            a0, a1 = A_prev[side].ravel()[flashing], An.ravel()[flashing]
+            l_prev = L_prev[side].ravel()[flashing]
+            tk_prev = t0
+            for k in range(1, n_f + 1):
+                wk = k / n_f
+                tk = t0 + (t1 - t0) * wk if k < n_f else t1
+                lk = (Ln.ravel()[flashing] if k == n_f
+                      else b0 + wk * (b1 - b0) + (a0 + wk * (a1 - a0)) * np.sin(omega * tk))
+                buf.append(pix[side].step(l_prev, lk, tk_prev, tk, flashing))
+                l_prev, tk_prev = lk, tk
+        L_prev[side][:] = Ln
+        A_prev[side][:] = An
+        base_prev[side] = base_new
+
+    n_chunks = int(np.ceil(duration_s / config.chunk_s - 1e-9))
+    chunk_edges = np.minimum(np.arange(n_chunks + 1) * config.chunk_s, duration_s)
+    chunk_edges[-1] = duration_s
+    out = {"left": [], "right": []}
+    steps_total = 0
+    bar = None
+    if config.progress:
+        from tqdm import tqdm
+        bar = tqdm(total=n_chunks, desc=f"simulate {scene}", unit="chunk", leave=False)
+    try:
+        for c in range(n_chunks):
+            ta, tb = float(chunk_edges[c]), float(chunk_edges[c + 1])
+            if tb <= ta:
+                continue
+            need = _max_motion_px(cam, depth_prev, traj.pose(ta), traj.pose(tb)) / config.max_px_per_step
+            n = int(min(max(np.ceil(need), 1), config.max_steps_per_chunk))
+            t_steps = ta + (tb - ta) * np.arange(1, n + 1) / n
+            t_steps[-1] = tb
+            t_prev = ta
+            buf = {"left": [], "right": []}
+            for ts in t_steps:
+                ts = float(ts)
+                Tl, Tr = poses(ts)
+                for side, T in (("left", Tl), ("right", Tr)):
+                    render(sc, cam, T, ts, out_L=L_new[side], out_Z=Z_buf, out_A=A_new[side])
+                    if side == "left":
+                        depth_prev[:] = Z_buf
+                    advance(side, t_prev, ts, buf[side])
+                t_prev = ts
+            steps_total += n
+            for side in ("left", "right"):
+                buf[side].append(noise_events(rngs[side], (H, W), ta, tb, config.noise_rate_hz, hot[side],
+                                              config.hot_pixel_rate_hz))
+                x = np.concatenate([b[0] for b in buf[side]])
+                y = np.concatenate([b[1] for b in buf[side]])
+                t = np.concatenate([b[2] for b in buf[side]])
+                p = np.concatenate([b[3] for b in buf[side]])
+                order = np.argsort(t, kind="stable")
+                arr = np.empty((order.size, 4))
+                arr[:, 0] = x[order]
+                arr[:, 1] = y[order]
+                arr[:, 2] = t[order]
+                arr[:, 3] = p[order]
+                out[side].append(arr)
+            if bar is not None:
+                bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+
+    events = {}
+    res = float(config.time_resolution_s)
+    for side in ("left", "right"):
+        ev = np.concatenate(out[side]) if out[side] else np.zeros((0, 4))
+        if res > 0:
+            ev[:, 2] = np.round(ev[:, 2] / res) * res
+        ev[:, 2] += t_start
+        events[side] = ev
+
+    # ---- frames
+    n_frames = int(np.floor(duration_s * config.frame_rate_hz + 1e-9)) + 1
+    frame_t = np.arange(n_frames) / config.frame_rate_hz
+    frames = {"left": np.empty((n_frames, H, W), np.uint8)}
+    if config.right_frames:
+        frames["right"] = np.empty((n_frames, H, W), np.uint8)
+    for i, t in enumerate(frame_t):
+        Tl, Tr = poses(float(t))
+        frames["left"][i] = _to_uint8(render(sc, cam, Tl, float(t))[0])
+        if config.right_frames:
+            frames["right"][i] = _to_uint8(render(sc, cam, Tr, float(t))[0])
+
+    # ---- ground truth (left camera)
+    n_gt = int(np.floor(duration_s * config.gt_rate_hz + 1e-9)) + 1
+    gt_t = np.arange(n_gt + 1) / config.gt_rate_hz  # one extra pose for the last flow
+    gt_pose = traj.poses(gt_t)
+    depth = np.empty((n_gt, H, W), np.float32)
+    flow = np.empty((n_gt, 2, H, W))
+    for i in range(n_gt):
+        Z = render(sc, cam, gt_pose[i], float(gt_t[i]))[1]
+        depth[i] = Z
+        flow[i] = flow_from_depth(cam, Z, gt_pose[i], gt_pose[i + 1])
+    if config.flow_frame0_quirk and n_gt > 1:
+        flow[0] = flow[1]
+
+    return SimResult(events, frames, t_start + frame_t, t_start + gt_t[:n_gt], depth, gt_pose[:n_gt], flow,
+                     sc, traj, config, rig, steps_total,
+                     {"scene": scene, "seed": int(seed), "duration_s": duration_s})
+
+
+def _calibration(rig: StereoRig):
+    from eval.calibration import CameraCalibration, StereoCalibration
+
+    cam = rig.camera
+    P_left = np.array([[cam.f, 0.0, cam.cx, 0.0], [0.0, cam.f, cam.cy, 0.0], [0.0, 0.0, 1.0, 0.0]])
+    P_right = P_left.copy()
+    P_right[0, 3] = -cam.f * rig.baseline_m
+    T_rl = invert_pose(rig.T_left_right)  # left-camera coordinates -> right-camera coordinates
+    common = dict(intrinsics=(cam.f, cam.f, cam.cx, cam.cy), distortion_model="equidistant",
+                  distortion_coeffs=np.zeros(4), resolution=(cam.width, cam.height),
+                  rectification_matrix=np.eye(3))
+    left = CameraCalibration(projection_matrix=P_left, **common)
+    right = CameraCalibration(projection_matrix=P_right, T_cn_cnm1=T_rl, **common)
+    return StereoCalibration(left, right)
+
+
+def write_result(result: SimResult, out_dir, name: str) -> dict:
+    """Write ``NAME_data.hdf5``, ``NAME_gt.hdf5`` and ``NAME_calib/`` under ``out_dir``; returns the paths."""
+    from eval.calibration import write_camchain, write_rectification_maps
+    from eval.mvsec import write_mvsec_data
+    from eval.mvsec_gt import write_mvsec_gt
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    cams = {}
+    for side in ("left", "right"):
+        cams[side] = {"events": result.events[side], "image_raw_ts": result.frame_ts}
+        if side in result.frames:
+            cams[side]["image_raw"] = result.frames[side]
+    data_path = write_mvsec_data(out / f"{name}_data.hdf5", cams)
+    gt_path = write_mvsec_gt(out / f"{name}_gt.hdf5", depth_image_rect=result.depth,
+                             depth_image_rect_ts=result.gt_ts, pose=result.pose, pose_ts=result.gt_ts,
+                             flow_dist=result.flow_dist, flow_dist_ts=result.gt_ts,
+                             odometry=result.pose, odometry_ts=result.gt_ts)
+    calib_dir = out / f"{name}_calib"
+    camchain = write_camchain(calib_dir / f"camchain-imucam-{name}.yaml", _calibration(result.rig))
+    xx, yy = result.rig.camera.pixel_grid()
+    maps = write_rectification_maps(calib_dir, name, xx, yy, xx, yy)
+    return {"data": Path(data_path), "gt": Path(gt_path), "calib_dir": calib_dir, "camchain": Path(camchain),
+            "rectification_maps": [Path(m) for m in maps]}
+
+
+def simulate(scene: str, out_dir, name: str | None = None, duration_s: float = 4.0, seed: int = 0,
+             config: SimConfig | None = None, **overrides) -> dict:
+    """Simulate ``scene`` and write an MVSEC-layout sequence.
+
+    Args:
+        scene: one of :func:`list_scenes`. out_dir: output folder (created).
+        name: sequence name (default ``sim_<scene>_s<seed>``).
+        duration_s: seconds of simulated time. seed: non-negative integer (same seed, same outputs).
+        config: :class:`SimConfig`; ``overrides`` replace single fields (e.g. ``progress=False``).
+
+    Returns:
+        ``{"data", "gt", "calib_dir", "camchain", "rectification_maps", "num_events": {side: N},
+        "render_steps"}``.
+    """
+    config = config or SimConfig()
+    if overrides:
+        unknown = set(overrides) - set(asdict(config))
+        if unknown:
+            raise ValueError(f"unknown SimConfig fields {sorted(unknown)}")
+        config = replace(config, **overrides)
+    name = name or f"sim_{scene}_s{seed}"
+    if not name or os.sep in name or name.startswith("."):
+        raise ValueError(f"invalid sequence name {name!r}")
+    result = run_simulation(scene, duration_s, seed, config)
+    paths = write_result(result, out_dir, name)
+    paths["num_events"] = {s: int(result.events[s].shape[0]) for s in result.events}
+    paths["render_steps"] = result.render_steps
+    return paths

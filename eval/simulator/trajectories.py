@@ -1,0 +1,113 @@
+"""Smooth camera trajectories ``t -> T_world_cam`` (left camera; world Z up, camera looks along +x).
+
+Every trajectory is analytic (sums of sinusoids with seeded random frequencies and phases), so a pose
+is available at any time, including past the end of the sequence (needed for the last GT flow).
+Orientation: ``R(t) = R_heading(t) R_base exp(w(t))`` where ``R_base`` points the camera (x right,
+y down, z forward) along world +x and ``w(t)`` is a rotation vector in the camera frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .camera import exp_so3, make_pose
+
+__all__ = [
+    "R_BASE",
+    "Trajectory",
+    "SinusoidTrajectory",
+    "indoor_trajectory",
+    "driving_trajectory",
+    "rotation_trajectory",
+]
+
+#: Camera looking along world +x: camera z -> world +x, camera x -> world -y, camera y -> world -z.
+R_BASE = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+
+
+class Trajectory:
+    """A camera trajectory: ``pose(t_s)`` returns the (4, 4) ``T_world_cam`` at relative time t."""
+
+    def pose(self, t_s: float) -> np.ndarray:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def poses(self, t_s) -> np.ndarray:
+        """(T, 4, 4) poses at the times (T,)."""
+        return np.stack([self.pose(float(t)) for t in np.asarray(t_s, dtype=np.float64).ravel()])
+
+
+def _sines(rng: np.random.Generator, amp, fmin: float, fmax: float, k: int = 2):
+    amp = np.asarray(amp, dtype=np.float64)
+    f = rng.uniform(fmin, fmax, (amp.size, k))
+    ph = rng.uniform(0, 2 * np.pi, (amp.size, k))
+    a = amp[:, None] * rng.uniform(0.6, 1.0, (amp.size, k)) / k
+    return a, f, ph
+
+
+def _eval(params, t: float) -> np.ndarray:
+    a, f, ph = params
+    # subtract the t = 0 value so that the motion starts at the base pose
+    return np.sum(a * (np.sin(2 * np.pi * f * t + ph) - np.sin(ph)), axis=1)
+
+
+@dataclass
+class SinusoidTrajectory(Trajectory):
+    """Centre ``c0 + v t + sum of sines``; orientation ``R_BASE exp(w(t))`` (heading from the path).
+
+    ``follow_heading``: rotate about world z by the path's heading (atan2 of the y over x velocity),
+    as a car does.
+    """
+
+    c0: np.ndarray
+    velocity: np.ndarray
+    pos_params: tuple | None
+    rot_params: tuple | None
+    follow_heading: bool = False
+
+    def center(self, t: float) -> np.ndarray:
+        c = self.c0 + self.velocity * t
+        if self.pos_params is not None:
+            c = c + _eval(self.pos_params, t)
+        return c
+
+    def pose(self, t_s: float) -> np.ndarray:
+        t = float(t_s)
+        if not np.isfinite(t):
+            raise ValueError(f"time must be finite, got {t_s}")
+        R = R_BASE
+        if self.rot_params is not None:
+            R = R @ exp_so3(_eval(self.rot_params, t))
+        if self.follow_heading:
+            h = 1e-3
+            d = self.center(t + h) - self.center(t - h)
+            yaw = np.arctan2(d[1], d[0])
+            cz, sz = np.cos(yaw), np.sin(yaw)
+            R = np.array([[cz, -sz, 0.0], [sz, cz, 0.0], [0.0, 0.0, 1.0]]) @ R
+        return make_pose(R, self.center(t))
+
+
+def indoor_trajectory(rng: np.random.Generator, speed_scale: float = 1.0) -> SinusoidTrajectory:
+    """6-DoF flight around (0, 0, 1.4) m: +-0.5 m in x, y, +-0.25 m in z, yaw +-0.35 rad,
+    pitch/roll +-0.12 rad (peak speeds about 1 m/s and 1 rad/s at ``speed_scale`` 1)."""
+    s = float(speed_scale)
+    pos = _sines(rng, [0.5, 0.5, 0.25], 0.1 * s, 0.3 * s)
+    rot = _sines(rng, [0.12, 0.35, 0.10], 0.15 * s, 0.45 * s)  # camera x (pitch), y (yaw), z (roll)
+    return SinusoidTrajectory(np.array([0.0, 0.0, 1.4]), np.zeros(3), pos, rot)
+
+
+def driving_trajectory(rng: np.random.Generator, speed_mps: float = 8.0) -> SinusoidTrajectory:
+    """Forward drive along +x at ``speed_mps`` at 1.4 m height, a gentle lane weave (+-0.4 m), small
+    pitch/roll bounce; the heading follows the path."""
+    pos = _sines(rng, [0.0, 0.4, 0.02], 0.05, 0.2)
+    rot = _sines(rng, [0.01, 0.0, 0.005], 0.5, 1.5)
+    return SinusoidTrajectory(np.array([0.0, 0.0, 1.4]), np.array([float(speed_mps), 0.0, 0.0]),
+                              pos, rot, follow_heading=True)
+
+
+def rotation_trajectory(rng: np.random.Generator, speed_scale: float = 1.0) -> SinusoidTrajectory:
+    """Pure rotation about the fixed centre (0, 0, 0): +-0.3 rad pitch, +-0.45 rad yaw, +-0.3 rad roll."""
+    s = float(speed_scale)
+    rot = _sines(rng, [0.3, 0.45, 0.3], 0.2 * s, 0.5 * s)
+    return SinusoidTrajectory(np.zeros(3), np.zeros(3), None, rot)

@@ -1,0 +1,377 @@
+"""Result tables in the paper's layout (Markdown or LaTeX), with optional published reference rows.
+
+Flow table (Zhu et al. 2019, Table 1 layout): methods as rows, grouped by dt (1 frame, then 4 frames);
+sequences as columns (outdoor_day1, indoor_flying1, indoor_flying2, indoor_flying3), each with
+AEE (px) and % outlier. Egomotion table: ARPE (deg) and ARRE (rad) per sequence. Depth table: mean
+depth error (m) at 10/20/30 m per sequence. Published rows (MVSEC.md section 6) are added with
+``include_published=True`` and marked "(published)".
+
+Evaluation folders: :func:`load_results` reads every ``metrics.json`` under the given folders. The
+fields it uses (written by the evaluation runner)::
+
+    {"method": str, "sequence": str, "dt": 1 | 4,
+     "protocol": {"name": str, ...},                       # FlowProtocol.to_dict()
+     "sequence_metrics": {"aee": float, "outlier_pct": float, ...},
+     "egomotion": {"arpe_deg": float, "arre_rad": float, "arre_norm": "angle" | "frobenius"},  # optional
+     "depth": {"10": float, "20": float, "30": float}}      # optional, metres
+
+``method`` defaults to the folder name holding the file; ``sequence_metrics`` may be absent in an
+egomotion- or depth-only file.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+__all__ = [
+    "DEPTH_SEQUENCES",
+    "DEPTH_THRESHOLDS",
+    "EGOMOTION_SEQUENCES",
+    "FLOW_SEQUENCES",
+    "PUBLISHED_DEPTH",
+    "PUBLISHED_EGOMOTION",
+    "PUBLISHED_FLOW",
+    "DepthRow",
+    "EgomotionRow",
+    "FlowRow",
+    "Results",
+    "TableError",
+    "depth_table",
+    "egomotion_table",
+    "flow_table",
+    "load_results",
+    "tables_from_dirs",
+    "write_text_atomic",
+]
+
+FLOW_SEQUENCES = ("outdoor_day1", "indoor_flying1", "indoor_flying2", "indoor_flying3")
+EGOMOTION_SEQUENCES = ("outdoor_day1",)
+DEPTH_SEQUENCES = ("outdoor_day1", "outdoor_night1", "outdoor_night2", "outdoor_night3")
+DEPTH_THRESHOLDS = (10, 20, 30)
+
+
+class TableError(ValueError):
+    """Results that cannot be tabulated (conflicting entries, mixed protocols, unreadable files)."""
+
+
+@dataclass
+class FlowRow:
+    """One method's flow figures: ``results[(sequence, dt)] = (aee_px, outlier_pct)``."""
+
+    method: str
+    results: dict = field(default_factory=dict)
+    published: bool = False
+    protocol: str | None = None
+
+
+@dataclass
+class EgomotionRow:
+    """``results[sequence] = (arpe_deg, arre_rad)``; ``arre_norm`` states the ARRE norm (None: not stated)."""
+
+    method: str
+    results: dict = field(default_factory=dict)
+    published: bool = False
+    arre_norm: str | None = None
+
+
+@dataclass
+class DepthRow:
+    """``results[sequence] = {threshold_m: mean_error_m}``."""
+
+    method: str
+    results: dict = field(default_factory=dict)
+    published: bool = False
+
+
+_FLOW_PUB = {
+    "Zhu et al. 2019": {
+        1: (0.32, 0.0, 0.58, 0.0, 1.02, 4.0, 0.87, 3.0),
+        4: (1.30, 9.7, 2.18, 24.2, 3.85, 46.8, 3.18, 47.8),
+    },
+    "EV-FlowNet": {
+        1: (0.49, 0.2, 1.03, 2.2, 1.72, 15.1, 1.53, 11.9),
+        4: (1.23, 7.3, 2.25, 24.7, 4.05, 45.3, 3.45, 39.7),
+    },
+}
+PUBLISHED_FLOW: tuple[FlowRow, ...] = tuple(
+    FlowRow(method, {(seq, dt): (vals[2 * i], vals[2 * i + 1])
+                     for dt, vals in by_dt.items() for i, seq in enumerate(FLOW_SEQUENCES)}, published=True)
+    for method, by_dt in _FLOW_PUB.items()
+)
+PUBLISHED_EGOMOTION: tuple[EgomotionRow, ...] = (
+    EgomotionRow("Zhu et al. 2019", {"outdoor_day1": (7.74, 0.00867)}, published=True),
+    EgomotionRow("SFMLearner", {"outdoor_day1": (16.27, 0.00939)}, published=True),
+)
+PUBLISHED_DEPTH: tuple[DepthRow, ...] = (
+    DepthRow("Zhu et al. 2019", {
+        "outdoor_day1": {10: 2.72, 20: 3.84, 30: 4.40},
+        "outdoor_night1": {10: 3.13, 20: 4.02, 30: 4.89},
+        "outdoor_night2": {10: 2.19, 20: 3.15, 30: 3.92},
+        "outdoor_night3": {10: 2.86, 20: 4.46, 30: 5.05},
+    }, published=True),
+)
+
+
+# ------------------------------------------------------------------------------------- rendering
+
+def _cell(value, digits: int) -> str:
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "-"
+    return f"{float(value):.{digits}f}"
+
+
+_LATEX = {"\\": r"\textbackslash{}", "_": r"\_", "%": r"\%", "&": r"\&", "#": r"\#", "$": r"\$",
+          "{": r"\{", "}": r"\}"}
+
+
+def _latex_escape(text: str) -> str:
+    return "".join(_LATEX.get(c, c) for c in text)
+
+
+def _label(method: str, published: bool) -> str:
+    return f"{method} (published)" if published else method
+
+
+def _render(groups: list[tuple[str, int]], subs: list[str], blocks: list[tuple[str | None, list[list[str]]]],
+            fmt: str, caption: str | None) -> str:
+    """groups: top header (label, span) over the value columns; subs: one label per value column;
+    blocks: (block title or None, rows of [method, values...])."""
+    if fmt == "markdown":
+        titled = any(title is not None for title, _ in blocks)
+        head = (["Block"] if titled else []) + ["Method"]
+        cols = []
+        col = 0
+        for label, span in groups:
+            for s in subs[col:col + span]:
+                cols.append(f"{label} {s}".strip())
+            col += span
+        lines = ["| " + " | ".join(head + cols) + " |", "|" + "---|" * (len(head) + len(cols))]
+        for title, rows in blocks:
+            for row in rows:
+                lead = [title] if titled else []
+                lines.append("| " + " | ".join(lead + row) + " |")
+        text = "\n".join(lines)
+        return (text + f"\n\n{caption}" if caption else text) + "\n"
+    if fmt == "latex":
+        ncols = 1 + len(subs)
+        lines = [r"\begin{tabular}{l" + "c" * len(subs) + "}", r"\toprule"]
+        top = [""]
+        rules = []
+        col = 2
+        for label, span in groups:
+            name = _latex_escape(label)
+            top.append(rf"\multicolumn{{{span}}}{{c}}{{{name}}}" if span > 1 else name)
+            rules.append(rf"\cmidrule(lr){{{col}-{col + span - 1}}}")
+            col += span
+        if any(label for label, _ in groups):
+            lines.append(" & ".join(top) + r" \\")
+            lines.append(" ".join(rules))
+        lines.append(" & ".join(["Method"] + [_latex_escape(s) for s in subs]) + r" \\")
+        for title, rows in blocks:
+            lines.append(r"\midrule")
+            if title is not None:
+                lines.append(rf"\multicolumn{{{ncols}}}{{l}}{{{_latex_escape(title)}}} \\")
+            for row in rows:
+                lines.append(" & ".join([_latex_escape(row[0])] + row[1:]) + r" \\")
+        lines += [r"\bottomrule", r"\end{tabular}"]
+        if caption:
+            lines.append("% " + caption)
+        return "\n".join(lines) + "\n"
+    raise TableError(f"unknown table format {fmt!r}; use 'markdown' or 'latex'")
+
+
+def flow_table(rows: Iterable[FlowRow], fmt: str = "markdown", include_published: bool = False, *,
+               sequences: Sequence[str] = FLOW_SEQUENCES, dts: Sequence[int] = (1, 4),
+               aee_digits: int = 2, outlier_digits: int = 1) -> str:
+    """The paper's flow table: a block per dt, a row per method, AEE and % outlier per sequence.
+
+    Args:
+        rows: :class:`FlowRow` results (for example from :func:`load_results`).
+        fmt: "markdown" or "latex".
+        include_published: append the rows of :data:`PUBLISHED_FLOW`, marked "(published)".
+        sequences, dts: columns and row blocks. Missing figures are shown as "-"; a method without
+            any figure for a dt has no row in that block.
+    """
+    rows = list(rows) + (list(PUBLISHED_FLOW) if include_published else [])
+    protocols = sorted({r.protocol for r in rows if r.protocol})
+    blocks = []
+    for dt in dts:
+        body = []
+        for r in rows:
+            if not any((seq, int(dt)) in r.results for seq in sequences):
+                continue  # no figures for this dt: no row in its block
+            cells = [_label(r.method, r.published)]
+            for seq in sequences:
+                aee, out = r.results.get((seq, int(dt)), (None, None))
+                cells += [_cell(aee, aee_digits), _cell(out, outlier_digits)]
+            body.append(cells)
+        blocks.append((f"dt = {dt} frame" + ("s" if dt != 1 else ""), body))
+    caption = ("AEE in pixels; % outlier per the protocol (standard: share of pixels with EE > 3 px; "
+               "evflownet: 1 - share with EE < 3 px).")
+    if protocols:
+        caption += " Protocol: " + ", ".join(protocols) + "."
+    if include_published:
+        caption += " Published rows: numbers as reported in the papers (Zhu et al. 2019)."
+    return _render([(s, 2) for s in sequences], ["AEE", "% Outlier"] * len(sequences), blocks, fmt, caption)
+
+
+def egomotion_table(rows: Iterable[EgomotionRow], fmt: str = "markdown", include_published: bool = False, *,
+                    sequences: Sequence[str] = EGOMOTION_SEQUENCES) -> str:
+    """ARPE (deg) and ARRE (rad) per sequence, a row per method; ARRE norms are stated in the caption."""
+    rows = list(rows) + (list(PUBLISHED_EGOMOTION) if include_published else [])
+    body = []
+    for r in rows:
+        cells = [_label(r.method, r.published)]
+        for seq in sequences:
+            arpe, arre = r.results.get(seq, (None, None))
+            cells += [_cell(arpe, 2), _cell(arre, 5)]
+        body.append(cells)
+    norms = sorted({f"{r.method}: {r.arre_norm}" for r in rows if r.arre_norm})
+    caption = "ARPE in degrees, ARRE in radians."
+    if norms:
+        caption += (" ARRE norm (angle = rotation angle, frobenius = sqrt(2) x angle): "
+                    + "; ".join(norms) + ".")
+    return _render([(s, 2) for s in sequences], ["ARPE (deg)", "ARRE (rad)"] * len(sequences),
+                   [(None, body)], fmt, caption)
+
+
+def depth_table(rows: Iterable[DepthRow], fmt: str = "markdown", include_published: bool = False, *,
+                sequences: Sequence[str] = DEPTH_SEQUENCES,
+                thresholds: Sequence[int] = DEPTH_THRESHOLDS) -> str:
+    """Mean depth error (m) at each threshold per sequence, a row per method."""
+    rows = list(rows) + (list(PUBLISHED_DEPTH) if include_published else [])
+    body = []
+    for r in rows:
+        cells = [_label(r.method, r.published)]
+        for seq in sequences:
+            by_thr = r.results.get(seq, {})
+            cells += [_cell(by_thr.get(c), 2) for c in thresholds]
+        body.append(cells)
+    return _render([(s, len(thresholds)) for s in sequences], [f"{c} m" for c in thresholds] * len(sequences),
+                   [(None, body)], fmt,
+                   "Average depth error in metres over pixels with events and GT below the threshold.")
+
+
+# ---------------------------------------------------------------------------------- loading
+
+@dataclass
+class Results:
+    """Rows gathered from evaluation folders."""
+
+    flow: list[FlowRow]
+    egomotion: list[EgomotionRow]
+    depth: list[DepthRow]
+
+
+def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Results:
+    """Gather :class:`FlowRow` / :class:`EgomotionRow` / :class:`DepthRow` from every ``metrics.json``
+    found (recursively) under ``dirs``; rows keep the order in which methods are first seen.
+
+    Raises:
+        TableError: no metrics.json found, an unreadable file, a missing field, the same
+            (method, sequence, dt) twice, or flow results under different protocols (unless allowed).
+    """
+    files: list[Path] = []
+    for d in dirs:
+        d = Path(d)
+        if d.is_file() and d.name == "metrics.json":
+            files.append(d)
+        elif d.is_dir():
+            found = sorted(d.rglob("metrics.json"))
+            if not found:
+                raise TableError(f"{d}: no metrics.json found")
+            files += found
+        else:
+            raise TableError(f"{d}: not a folder or a metrics.json file")
+    flow: dict[str, FlowRow] = {}
+    ego: dict[str, EgomotionRow] = {}
+    depth: dict[str, DepthRow] = {}
+    seen: dict[tuple, Path] = {}
+    protocols: dict[str, Path] = {}
+    for path in files:
+        try:
+            data = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise TableError(f"{path}: cannot read ({exc})") from exc
+        if not isinstance(data, dict):
+            raise TableError(f"{path}: top level must be an object")
+        method = str(data.get("method") or path.parent.name)
+        if "sequence" not in data:
+            raise TableError(f"{path}: missing key 'sequence'")
+        seq = str(data["sequence"])
+        if "sequence_metrics" in data:
+            if "dt" not in data:
+                raise TableError(f"{path}: missing key 'dt'")
+            dt = int(data["dt"])
+            m = data["sequence_metrics"]
+            for key in ("aee", "outlier_pct"):
+                if key not in m:
+                    raise TableError(f"{path}: missing key 'sequence_metrics/{key}'")
+            key = ("flow", method, seq, dt)
+            if key in seen:
+                raise TableError(f"{path}: {method} / {seq} / dt={dt} already given by {seen[key]}")
+            seen[key] = path
+            proto = (data.get("protocol") or {}).get("name")
+            if proto:
+                protocols.setdefault(proto, path)
+            row = flow.setdefault(method, FlowRow(method, protocol=proto))
+            if row.protocol != proto and not allow_mixed_protocols:
+                raise TableError(f"{path}: method {method} mixes protocols {row.protocol!r} and {proto!r}")
+            row.results[(seq, dt)] = (float(m["aee"]), float(m["outlier_pct"]))
+        if "egomotion" in data:
+            e = data["egomotion"]
+            key = ("ego", method, seq)
+            if key in seen:
+                raise TableError(f"{path}: egomotion of {method} / {seq} already given by {seen[key]}")
+            seen[key] = path
+            row_e = ego.setdefault(method, EgomotionRow(method, arre_norm=e.get("arre_norm")))
+            row_e.results[seq] = (float(e["arpe_deg"]), float(e["arre_rad"]))
+        if "depth" in data:
+            key = ("depth", method, seq)
+            if key in seen:
+                raise TableError(f"{path}: depth of {method} / {seq} already given by {seen[key]}")
+            seen[key] = path
+            row_d = depth.setdefault(method, DepthRow(method))
+            row_d.results[seq] = {int(float(c)): float(v) for c, v in data["depth"].items()}
+    if len(protocols) > 1 and not allow_mixed_protocols:
+        where = ", ".join(f"{p} ({f})" for p, f in protocols.items())
+        raise TableError(f"flow results use different protocols: {where}; evaluate with one protocol "
+                         "or pass allow_mixed_protocols")
+    return Results(list(flow.values()), list(ego.values()), list(depth.values()))
+
+
+def tables_from_dirs(dirs: Iterable, fmt: str = "markdown", include_published: bool = False, *,
+                     allow_mixed_protocols: bool = False) -> str:
+    """Everything ``cmax tables DIR [DIR ...]`` prints: the flow table, then the egomotion and depth
+    tables when any folder holds such results (published rows optional)."""
+    res = load_results(dirs, allow_mixed_protocols=allow_mixed_protocols)
+    parts = []
+    if res.flow or include_published:
+        parts.append(flow_table(res.flow, fmt, include_published))
+    if res.egomotion:
+        parts.append(egomotion_table(res.egomotion, fmt, include_published))
+    if res.depth:
+        parts.append(depth_table(res.depth, fmt, include_published))
+    return "\n".join(parts)
+
+
+def write_text_atomic(path, text: str) -> Path:
+    """Write ``text`` to ``path`` through a temporary file in the same folder and ``os.replace``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path

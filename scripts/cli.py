@@ -1,0 +1,206 @@
+"""The ``cmax`` command line: ``cmax <command> ...`` (``cmax --help`` lists the commands).
+
+Commands are registered in :data:`COMMANDS` as ``(name, add_arguments, run)``; adding one is a new
+entry. Errors from bad input print one line ``cmax: error: ...`` and exit with status 2.
+
+``cmax solve EVENTS --out RESULT.h5`` solves per-patch flow on every window of EVENTS:
+
+* an MVSEC ``*_data.hdf5``: windows from grayscale frame i to i + dt (``--dt``), ``--camera``;
+* an ``.npz`` with arrays t, x, y, p: consecutive windows of ``--window-ms`` (default 30) or of
+  ``--window-events`` events. Its sensor size comes from ``--sensor-size``, the file, or else the
+  largest coordinates (reported).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from functools import partial
+from pathlib import Path
+
+import numpy as np
+
+from cmax.driver import DriverError, InMemorySource, run_windows, windows_by_count, windows_by_time
+from cmax.events import EventsError, load_npz
+from cmax.patch_flow import PatchFlowConfig, solve_patch_flow
+from cmax.result_file import ResultFileError, read_result, summarize
+from eval.mvsec import MvsecData, MvsecFormatError
+
+__all__ = ["COMMANDS", "CliError", "build_parser", "main"]
+
+_MVSEC_SUFFIXES = (".hdf5", ".h5")
+_INPUT_ERRORS = (EventsError, MvsecFormatError, DriverError, ResultFileError, OSError)
+
+
+class CliError(ValueError):
+    """Bad command-line input (printed as one line)."""
+
+
+# -- solve ----------------------------------------------------------------------------------------------
+
+def _add_solve(p: argparse.ArgumentParser) -> None:
+    p.add_argument("events", metavar="EVENTS", help="MVSEC *_data.hdf5, or .npz with arrays t, x, y, p")
+    p.add_argument("--out", required=True, metavar="RESULT.h5", help="result file (HDF5) to write")
+    p.add_argument("--dt", type=int, choices=(1, 4), default=None,
+                   help="MVSEC: window from grayscale frame i to i+dt (default 1)")
+    p.add_argument("--frame-step", type=int, default=None, metavar="S",
+                   help="MVSEC: first frames of the windows are 0, S, 2S, ... (default 1)")
+    p.add_argument("--camera", choices=("left", "right"), default=None, help="MVSEC camera (default left)")
+    group = p.add_mutually_exclusive_group()
+    group.add_argument("--window-ms", type=float, default=None, metavar="MS",
+                       help=".npz: window length in milliseconds (default 30)")
+    group.add_argument("--window-events", type=int, default=None, metavar="N",
+                       help=".npz: windows of N events instead")
+    p.add_argument("--jobs", type=int, default=1, metavar="J", help="worker processes (default 1)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue an interrupted run / reuse finished windows")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing result")
+    p.add_argument("--patch-size", type=int, default=PatchFlowConfig.patch_size, metavar="PX",
+                   help=f"patch size in pixels (default {PatchFlowConfig.patch_size})")
+    p.add_argument("--sensor-size", type=int, nargs=2, default=None, metavar=("H", "W"),
+                   help="sensor height and width; checked against the file")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--figure", default=None, metavar="FIG.png",
+                   help="write a before/after figure of warped events for a few windows")
+
+
+def _check_solve_args(args) -> None:
+    if args.window_ms is not None and not (math.isfinite(args.window_ms) and args.window_ms > 0):
+        raise CliError(f"--window-ms must be a positive number of milliseconds, got {args.window_ms}")
+    if args.window_events is not None and args.window_events < 1:
+        raise CliError(f"--window-events must be >= 1, got {args.window_events}")
+    if args.jobs < 1:
+        raise CliError(f"--jobs must be >= 1, got {args.jobs}")
+    if args.patch_size < 1:
+        raise CliError(f"--patch-size must be >= 1, got {args.patch_size}")
+    if args.frame_step is not None and args.frame_step < 1:
+        raise CliError(f"--frame-step must be >= 1, got {args.frame_step}")
+    if args.sensor_size is not None and min(args.sensor_size) < 1:
+        raise CliError(f"--sensor-size must be two positive integers H W, got {args.sensor_size}")
+    if args.resume and args.overwrite:
+        raise CliError("--resume and --overwrite exclude each other")
+    if args.figure is not None and Path(args.figure).suffix.lower() != ".png":
+        raise CliError(f"--figure must name a .png file, got {args.figure!r}")
+    if Path(args.out).resolve() == Path(args.events).resolve():
+        raise CliError("--out must not be the input file")
+
+
+def _open_input(args):
+    """(source, windows, input attrs, note) for the EVENTS argument."""
+    path = Path(args.events)
+    suffix = path.suffix.lower()
+    if suffix in _MVSEC_SUFFIXES:
+        if args.window_ms is not None or args.window_events is not None:
+            raise CliError("an MVSEC file is split at its grayscale frames (--dt); --window-ms and "
+                           "--window-events apply to .npz input")
+        camera = args.camera or "left"
+        dt = args.dt or 1
+        step = args.frame_step or 1
+        data = MvsecData(path, camera, None if args.sensor_size is None else tuple(args.sensor_size)).open()
+        for key in ("image_raw_ts", "image_raw_event_inds"):
+            if not data.has(key):
+                raise MvsecFormatError(f"{path}: davis/{camera}/{key}: missing key "
+                                       "(needed for frame windows)")
+        windows = data.frame_windows(dt, step=step)
+        attrs = {"input_format": "mvsec", "camera": camera, "windowing": "frames", "dt_frames": dt,
+                 "frame_step": step}
+        return data, windows, attrs, None
+    if suffix == ".npz":
+        for flag, value in (("--dt", args.dt), ("--camera", args.camera), ("--frame-step", args.frame_step)):
+            if value is not None:
+                raise CliError(f"{flag} applies to MVSEC .hdf5 input, not to an .npz")
+        note = None
+        events = load_npz(path, None if args.sensor_size is None else tuple(args.sensor_size))
+        if events.sensor_size is None:
+            if len(events) == 0:
+                raise CliError(f"{path}: no events")
+            size = (int(math.ceil(float(events.y.max()) + 0.5)), int(math.ceil(float(events.x.max()) + 0.5)))
+            events = load_npz(path, size)
+            note = (f"sensor size {size[0]}x{size[1]} (H x W) inferred from the largest coordinates; "
+                    "give --sensor-size to set it")
+        if args.window_events is not None:
+            windows = windows_by_count(events, args.window_events)
+            attrs = {"windowing": "events", "window_events": int(args.window_events)}
+        else:
+            window_ms = 30.0 if args.window_ms is None else float(args.window_ms)
+            windows = windows_by_time(events, window_ms * 1e-3)
+            attrs = {"windowing": "time", "window_ms": window_ms}
+        return InMemorySource(events), windows, {"input_format": "npz", **attrs}, note
+    raise CliError(f"EVENTS must be an MVSEC *_data.hdf5 (.hdf5, .h5) or an .npz with t, x, y, p; "
+                   f"got {str(path)!r}")
+
+
+def _run_solve(args) -> int:
+    _check_solve_args(args)
+    source, windows, input_attrs, note = _open_input(args)
+    if note:
+        print(f"cmax: note: {note}", file=sys.stderr)
+    config = PatchFlowConfig(patch_size=int(args.patch_size))
+    solver = partial(solve_patch_flow, config=config)
+    attrs = {"method": "patch_flow", "solver": config.to_attrs(),
+             "source_file": str(Path(args.events).resolve()), "min_events": config.min_events, **input_attrs}
+    report = run_windows(solver, source, windows, args.out, jobs=args.jobs, resume=args.resume,
+                         overwrite=args.overwrite, progress=not args.no_progress,
+                         min_events=config.min_events, attrs=attrs)
+    result = read_result(report.path, load_flow=args.figure is not None)
+    s = summarize(result)
+    flagged = ", ".join(f"{k}: {v}" for k, v in sorted(s["status_counts"].items()))
+    print(f"cmax solve: {s['windows']} windows ({report.computed} solved now, {report.reused} reused) "
+          f"in {report.wall_seconds:.1f} s -> {report.path}")
+    print(f"  ok {s['ok']}, flagged {s['flagged']}" + (f" ({flagged})" if flagged else ""))
+    reduction = s["mean_loss_reduction"]
+    seconds = s["mean_seconds"]
+    print("  mean loss reduction " + ("n/a" if np.isnan(reduction) else f"{100 * reduction:.1f} %")
+          + "; solver seconds per window " + ("n/a" if np.isnan(seconds) else f"{seconds:.4f}"))
+    if args.figure is not None:
+        from eval.figures_solve import save_solve_figure
+
+        if len(result) == 0:
+            print("cmax: note: no windows, no figure written", file=sys.stderr)
+        else:
+            print(f"  figure -> {save_solve_figure(args.figure, source, result)}")
+    return 0
+
+
+# -- the command table ------------------------------------------------------------------------------------
+
+COMMANDS = [
+    ("solve", "per-patch optical flow on every window of an event file", _add_solve, _run_solve),
+]
+"""``(name, one-line help, add_arguments(parser), run(args) -> exit status)`` of each subcommand."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``cmax`` argument parser with one subparser per entry of :data:`COMMANDS`."""
+    parser = argparse.ArgumentParser(prog="cmax", description="Motion estimation from event cameras by "
+                                     "motion compensation (contrast maximisation).")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", title="commands")
+    for name, help_text, add_arguments, run in COMMANDS:
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        add_arguments(p)
+        p.set_defaults(run=run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run ``cmax`` with ``argv`` (default ``sys.argv[1:]``); returns the exit status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "run", None) is None:
+        parser.print_help(sys.stderr)
+        return 2
+    try:
+        return int(args.run(args))
+    except (CliError, *_INPUT_ERRORS) as exc:
+        message = " ".join(str(exc).split()) or type(exc).__name__
+        print(f"cmax: error: {message}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("cmax: interrupted; finished windows are kept, run again with --resume to continue",
+              file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

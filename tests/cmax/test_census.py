@@ -1,0 +1,85 @@
+"""cmax.census: hard and soft census transforms against naive loops; soft vjp against finite differences."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cmax.census import census_offsets, census_transform, soft_census_transform, soft_census_vjp
+from tests import naive
+
+
+def test_offsets():
+    assert census_offsets(3) == [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)]
+    assert len(census_offsets(7)) == 48 and (0, 0) not in census_offsets(7)
+    for bad in (1, 2, 4):
+        with pytest.raises(ValueError, match="odd integer >= 3"):
+            census_offsets(bad)
+
+
+@pytest.mark.parametrize("window", [3, 5, 7])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_hard_census_matches_naive(window, seed):
+    rng = np.random.default_rng(seed)
+    img = rng.integers(0, 4, size=(6, 7)).astype(float)  # few levels: many ties (sign 0)
+    got = census_transform(img, window)
+    want = naive.census(img, window)
+    assert got.shape == (window * window - 1, 6, 7)
+    np.testing.assert_array_equal(got, want)
+    assert (got == 0).any() and (got == 1).any() and (got == -1).any()
+
+
+def test_hard_census_hand_computed():
+    img = np.array([[0.0, 5.0], [2.0, 2.0]])
+    c = census_transform(img, 3)
+    # pixel (0, 0): neighbours (0, 1) = 5 > 0, (1, 0) = 2 > 0, (1, 1) = 2 > 0, the rest outside -> 0
+    np.testing.assert_array_equal(c[:, 0, 0], [0, 0, 0, 0, 1, 0, 1, 1])
+    # pixel (1, 1): (0, 0) = 0 < 2, (0, 1) = 5 > 2, (1, 0) = 2 == 2
+    np.testing.assert_array_equal(c[:, 1, 1], [-1, 1, 0, 0, 0, 0, 0, 0])
+
+
+@pytest.mark.parametrize("window", [3, 5])
+@pytest.mark.parametrize("beta", [0.05, 0.5])
+def test_soft_census_matches_naive(window, beta):
+    img = np.random.default_rng(2).normal(size=(5, 6))
+    got = soft_census_transform(img, window, beta)
+    np.testing.assert_allclose(got, naive.soft_census(img, window, beta), rtol=1e-12, atol=1e-15)
+    assert np.abs(got).max() < 1.0
+
+
+def test_soft_tends_to_hard():
+    img = np.random.default_rng(3).normal(size=(5, 5))
+    hard = census_transform(img, 3)
+    soft = soft_census_transform(img, 3, beta=1e-9)
+    np.testing.assert_allclose(soft, hard, atol=1e-6)
+
+
+@pytest.mark.parametrize("window", [3, 5])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_soft_census_vjp_finite_differences(window, seed):
+    rng = np.random.default_rng(seed)
+    img = rng.normal(size=(5, 6))
+    beta = 0.3
+    g = rng.normal(size=(window * window - 1, 5, 6))
+    grad = soft_census_vjp(img, g, window, beta)
+    assert grad.shape == img.shape
+    h = 1e-6
+    fd = np.empty_like(img)
+    for idx in np.ndindex(img.shape):
+        e = np.zeros_like(img)
+        e[idx] = h
+        fd[idx] = (np.sum(g * soft_census_transform(img + e, window, beta))
+                   - np.sum(g * soft_census_transform(img - e, window, beta))) / (2 * h)
+    np.testing.assert_allclose(grad, fd, rtol=1e-6, atol=1e-8)
+
+
+def test_bad_input():
+    img = np.zeros((4, 4))
+    with pytest.raises(ValueError, match="beta must be > 0"):
+        soft_census_transform(img, 3, beta=0.0)
+    with pytest.raises(ValueError, match=r"shape \(H, W\)"):
+        census_transform(np.zeros((2, 4, 4)), 3)
+    with pytest.raises(ValueError, match="grad_out must have shape"):
+        soft_census_vjp(img, np.zeros((8, 4, 5)), 3)
+    with pytest.raises(ValueError, match="odd integer"):
+        census_transform(img, 4)

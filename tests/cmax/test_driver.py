@@ -1,0 +1,361 @@
+"""The sequence driver: correct windows reach the solver, parallel == serial, bad windows flagged,
+resume never redoes or loses a finished window, bad input is refused clearly."""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from functools import partial
+
+import numpy as np
+import pytest
+
+from cmax.driver import (
+    DriverError,
+    InMemorySource,
+    Window,
+    parts_dir_for,
+    run_windows,
+    solve_window,
+    windows_by_count,
+    windows_by_time,
+)
+from cmax.events import from_arrays
+from cmax.patch_flow import PatchFlowConfig, solve_patch_flow
+from cmax.result_file import read_result
+
+SIZE = (48, 64)  # (H, W)
+
+
+def _events(n: int = 3000, duration: float = 0.2, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    t = np.sort(rng.uniform(0.0, duration, n)) + 100.0
+    x = rng.integers(0, SIZE[1], n)
+    y = rng.integers(0, SIZE[0], n)
+    return from_arrays(x, y, t, rng.integers(0, 2, n), SIZE)
+
+
+@dataclass
+class FakeResult:
+    """Result-like: flow encodes what the solver saw; an extra (3,) array and an int field."""
+
+    flow_px_per_s: np.ndarray
+    loss_before: float
+    loss_after: float
+    iterations: int
+    seconds: float
+    status: str
+    num_events: int
+    angular_velocity_rad_per_s: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    evaluations: int = 0
+
+
+def fake_solver(
+    events, t0_s, t1_s, sensor_size, *, scale=1.0, log=None, fail_at=(), interrupt_at=None, die_at=None
+):
+    """Deterministic function of the window's events (so results can be checked by hand)."""
+    if log is not None:
+        with open(log, "a") as fh:
+            fh.write(f"{t0_s!r}\n")
+    if interrupt_at is not None and abs(t0_s - interrupt_at) < 1e-12:
+        raise KeyboardInterrupt
+    if die_at is not None and abs(t0_s - die_at) < 1e-12:
+        os._exit(3)  # a worker process killed mid-window (as by the OOM killer)
+    for t_fail in fail_at:
+        if abs(t0_s - t_fail) < 1e-12:
+            raise RuntimeError("boom\nsecond line")
+    h, w = sensor_size
+    flow = np.empty((2, h, w), np.float32)
+    flow[0] = len(events) * scale
+    flow[1] = float(events.x.mean())
+    return FakeResult(
+        flow,
+        float(events.t.sum() - len(events) * t0_s),
+        float(events.y.sum()),
+        len(events) % 7,
+        0.25,
+        "ok",
+        len(events),
+        np.array([events.t.min(), events.t.max(), t1_s - t0_s]),
+        int(events.p.sum()),
+    )
+
+
+def _calls(log) -> list[float]:
+    return [float(s) for s in log.read_text().split()] if log.exists() else []
+
+
+def _naive_window(ev, t0, t1):
+    m = (ev.t >= t0) & (ev.t < t1)
+    return ev.x[m], ev.y[m], ev.t[m], ev.p[m]
+
+
+def _assert_same_files(a, b):
+    ra, rb = read_result(a), read_result(b)
+    for name in (
+        "t0_s",
+        "t1_s",
+        "flow_px_per_s",
+        "loss_before",
+        "loss_after",
+        "seconds",
+        "iterations",
+        "num_events",
+        "event_i0",
+        "event_i1",
+    ):
+        np.testing.assert_array_equal(getattr(ra, name), getattr(rb, name), err_msg=name)
+    assert ra.status == rb.status and ra.attrs == rb.attrs
+    assert sorted(ra.extras) == sorted(rb.extras)
+    for name in ra.extras:
+        np.testing.assert_array_equal(ra.extras[name], rb.extras[name])
+
+
+def test_windows_by_time_and_count_match_naive():
+    ev = _events(1000, 0.1)
+    ws = windows_by_time(ev, 0.02)
+    assert ws[0].t0_s == ev.t[0] and ws[-1].t1_s > ev.t[-1]
+    assert sum(w.e1 - w.e0 for w in ws) == len(ev)
+    for w in ws:
+        np.testing.assert_array_equal(ev.t[w.e0 : w.e1], _naive_window(ev, w.t0_s, w.t1_s)[2])
+    wc = windows_by_count(ev, 300)
+    assert [(w.e0, w.e1) for w in wc] == [(0, 300), (300, 600), (600, 900), (900, 1000)]
+    assert wc[1].t0_s == ev.t[300] and wc[1].t1_s == ev.t[599]
+
+
+def test_run_serial_stores_what_the_solver_saw(tmp_path):
+    ev = _events()
+    windows = windows_by_time(ev, 0.02)
+    out = tmp_path / "r.h5"
+    report = run_windows(
+        partial(fake_solver, scale=2.0),
+        InMemorySource(ev),
+        windows,
+        out,
+        progress=False,
+        attrs={"method": "fake", "solver": {"scale": 2.0}},
+    )
+    assert report.windows == len(windows) == 10 and report.computed == 10 and report.reused == 0
+    assert not parts_dir_for(out).exists()  # parts are removed once the result is written
+    r = read_result(out)
+    assert r.sensor_size == SIZE and r.attrs == {"method": "fake", "solver": {"scale": 2.0}}
+    assert r.status == ("ok",) * 10
+    assert sorted(r.extras) == ["angular_velocity_rad_per_s", "evaluations"]
+    for k, w in enumerate(windows):
+        x, y, t, p = _naive_window(ev, w.t0_s, w.t1_s)
+        assert r.t0_s[k] == w.t0_s and r.t1_s[k] == w.t1_s
+        assert r.num_events[k] == len(t) and (r.event_i0[k], r.event_i1[k]) == (w.e0, w.e1)
+        np.testing.assert_array_equal(r.flow_px_per_s[k, 0], np.float32(len(t) * 2.0))
+        np.testing.assert_allclose(r.flow_px_per_s[k, 1], x.mean(), rtol=1e-6)
+        assert r.loss_after[k] == pytest.approx(y.sum()) and r.iterations[k] == len(t) % 7
+        np.testing.assert_array_equal(
+            r.extras["angular_velocity_rad_per_s"][k], [t.min(), t.max(), w.t1_s - w.t0_s]
+        )
+        assert r.extras["evaluations"][k] == p.sum()
+        assert r.seconds[k] == 0.25
+
+
+def test_parallel_equals_serial(tmp_path):
+    ev = _events()
+    windows = windows_by_time(ev, 0.025)
+    run_windows(fake_solver, InMemorySource(ev), windows, tmp_path / "a.h5", jobs=1, progress=False)
+    run_windows(fake_solver, InMemorySource(ev), windows, tmp_path / "b.h5", jobs=2, progress=False)
+    _assert_same_files(tmp_path / "a.h5", tmp_path / "b.h5")
+
+
+@pytest.mark.parametrize("jobs", [1, 2])
+def test_bad_windows_are_flagged_and_the_run_goes_on(tmp_path, jobs):
+    ev = _events(2000, 0.1)
+    t = ev.t
+    same_t = from_arrays(np.arange(50) % SIZE[1], np.zeros(50), np.full(50, 200.0), np.ones(50), SIZE)
+    windows = [
+        Window(t[0], t[500], 0, 500),  # ok
+        Window(t[500], t[500], 500, 500),  # t1 == t0
+        Window(t[600], t[500], 600, 600),  # t1 < t0
+        Window(t[700], t[705], 700, 705),  # 5 events < min_events
+        Window(t[800], t[1200], 800, 1200),  # solver raises
+        Window(t[1200], t[1999], 1200, 1999),  # ok
+    ]
+    out = tmp_path / "bad.h5"
+    run_windows(
+        partial(fake_solver, fail_at=(t[800],)),
+        InMemorySource(ev),
+        windows,
+        out,
+        min_events=10,
+        progress=False,
+        jobs=jobs,
+    )
+    r = read_result(out)
+    assert r.status[:4] == ("ok", "zero_duration", "zero_duration", "too_few_events")
+    assert r.status[4] == "error: RuntimeError: boom second line"  # one line
+    assert r.status[5] == "ok"
+    for k in (1, 2, 3, 4):
+        assert np.all(r.flow_px_per_s[k] == 0) and np.isnan(r.loss_before[k]) and np.isnan(r.loss_after[k])
+        assert np.all(np.isnan(r.extras["angular_velocity_rad_per_s"][k]))
+    assert r.num_events.tolist() == [500, 0, 0, 5, 400, 799]
+    # all events at one timestamp: zero duration even though t1 > t0
+    rec = solve_window(fake_solver, InMemorySource(same_t), Window(199.0, 201.0, 0, 50), SIZE, min_events=10)
+    assert rec.status == "zero_duration" and rec.num_events == 50
+
+
+def test_resume_after_interrupt_redoes_nothing_and_equals_uninterrupted(tmp_path):
+    ev = _events()
+    windows = windows_by_time(ev, 0.02)
+    source = InMemorySource(ev)
+    out = tmp_path / "r.h5"
+    log = tmp_path / "calls.txt"
+    with pytest.raises(KeyboardInterrupt):
+        run_windows(
+            partial(fake_solver, log=log, interrupt_at=windows[3].t0_s), source, windows, out, progress=False
+        )
+    assert not out.exists()
+    parts = sorted(p.name for p in parts_dir_for(out).glob("*.npz"))
+    assert parts == ["0000000.npz", "0000001.npz", "0000002.npz"]
+    log.unlink()
+    with pytest.raises(DriverError, match="unfinished run"):
+        run_windows(fake_solver, source, windows, out, progress=False)
+    report = run_windows(partial(fake_solver, log=log), source, windows, out, resume=True, progress=False)
+    assert report.computed == 7 and report.reused == 3
+    assert _calls(log) == [w.t0_s for w in windows[3:]]  # finished windows were not redone
+    run_windows(fake_solver, source, windows, tmp_path / "ref.h5", progress=False)
+    _assert_same_files(out, tmp_path / "ref.h5")
+    # resuming a finished result does nothing at all
+    log.unlink()
+    report = run_windows(partial(fake_solver, log=log), source, windows, out, resume=True, progress=False)
+    assert report.computed == 0 and report.reused == 10 and _calls(log) == []
+
+
+def test_resume_with_existing_parts_in_parallel(tmp_path):
+    ev = _events()
+    windows = windows_by_time(ev, 0.02)
+    source = InMemorySource(ev)
+    out = tmp_path / "r.h5"
+    run_windows(fake_solver, source, windows, out, progress=False, keep_parts=True)
+    ref = tmp_path / "ref.h5"
+    out.rename(ref)
+    parts = parts_dir_for(out)
+    for k in (1, 4, 5, 9):
+        (parts / f"{k:07d}.npz").unlink()
+    (parts / "0000002.npz").write_bytes(b"garbage")  # unreadable part: solved again (with a warning)
+    log = tmp_path / "calls.txt"
+    with pytest.warns(UserWarning, match="solving window 2 again"):
+        report = run_windows(
+            partial(fake_solver, log=log), source, windows, out, resume=True, jobs=2, progress=False
+        )
+    assert report.computed == 5 and report.reused == 5
+    assert sorted(_calls(log)) == sorted(windows[k].t0_s for k in (1, 2, 4, 5, 9))
+    _assert_same_files(out, ref)
+
+
+def test_a_dead_worker_stops_the_run_cleanly_and_resume_completes_it(tmp_path):
+    ev = _events()
+    windows = windows_by_time(ev, 0.02)
+    source = InMemorySource(ev)
+    out = tmp_path / "r.h5"
+    with pytest.raises(DriverError, match="a worker process died"):
+        run_windows(
+            partial(fake_solver, die_at=windows[3].t0_s), source, windows, out, jobs=2, progress=False
+        )
+    assert not out.exists()
+    kept = {int(p.stem) for p in parts_dir_for(out).glob("*.npz")}
+    assert 3 not in kept
+    log = tmp_path / "calls.txt"
+    report = run_windows(
+        partial(fake_solver, log=log), source, windows, out, jobs=2, resume=True, progress=False
+    )
+    assert report.reused == len(kept) and report.computed == 10 - len(kept)
+    assert sorted(_calls(log)) == sorted(windows[k].t0_s for k in range(10) if k not in kept)
+    run_windows(fake_solver, source, windows, tmp_path / "ref.h5", progress=False)
+    _assert_same_files(out, tmp_path / "ref.h5")
+
+
+def test_existing_output_and_settings_mismatch(tmp_path):
+    ev = _events(500, 0.05)
+    windows = windows_by_time(ev, 0.01)
+    source = InMemorySource(ev)
+    out = tmp_path / "r.h5"
+    run_windows(fake_solver, source, windows, out, progress=False, attrs={"solver": {"scale": 1}})
+    with pytest.raises(DriverError, match="exists; use resume"):
+        run_windows(fake_solver, source, windows, out, progress=False, attrs={"solver": {"scale": 1}})
+    with pytest.raises(DriverError, match=r"other windows or settings \(differences: attrs.solver.scale\)"):
+        run_windows(
+            fake_solver, source, windows, out, resume=True, progress=False, attrs={"solver": {"scale": 2}}
+        )
+    with pytest.raises(DriverError, match="either resume or overwrite"):
+        run_windows(fake_solver, source, windows, out, resume=True, overwrite=True, progress=False)
+    run_windows(
+        partial(fake_solver, scale=3.0),
+        source,
+        windows,
+        out,
+        overwrite=True,
+        progress=False,
+        attrs={"solver": {"scale": 3}},
+    )
+    r = read_result(out)
+    assert r.attrs["solver"]["scale"] == 3
+    np.testing.assert_array_equal(r.flow_px_per_s[:, 0, 0, 0], r.num_events * 3.0)
+    # parts of an unfinished run with other settings are not mixed in
+    parts = parts_dir_for(tmp_path / "p.h5")
+    parts.mkdir()
+    (parts / "manifest.json").write_text(json.dumps({"attrs": {"other": 1}}))
+    with pytest.raises(
+        DriverError,
+        match=r"parts made with other windows or settings \(differences: attrs.other, sensor_size, windows\)",
+    ):
+        run_windows(fake_solver, source, windows, tmp_path / "p.h5", resume=True, progress=False)
+
+
+def test_bad_input_is_refused(tmp_path):
+    ev = _events(500, 0.05)
+    source = InMemorySource(ev)
+    ok = [Window(ev.t[0], ev.t[-1], 0, 500)]
+    with pytest.raises(DriverError, match="sensor size 10x10 .* does not match the input's 48x64"):
+        run_windows(fake_solver, source, ok, tmp_path / "a.h5", sensor_size=(10, 10), progress=False)
+    with pytest.raises(DriverError, match=r"event range \[0, 501\) is not inside the input's 500 events"):
+        run_windows(fake_solver, source, [Window(0.0, 1.0, 0, 501)], tmp_path / "a.h5", progress=False)
+    with pytest.raises(DriverError, match="must be finite"):
+        run_windows(fake_solver, source, [(0.0, float("nan"), 0, 5)], tmp_path / "a.h5", progress=False)
+    with pytest.raises(DriverError, match="jobs must be >= 1"):
+        run_windows(fake_solver, source, ok, tmp_path / "a.h5", jobs=0, progress=False)
+    with pytest.raises(DriverError, match="no sensor size"):
+        InMemorySource(from_arrays([1], [1], [0.0], [1]))
+
+
+class _WrongSizeSource:
+    """Declares 48x64 but its events extend to x = 99: must be a clear error, not a flagged window."""
+
+    sensor_size = SIZE
+    num_events = 200
+
+    def events(self, i0, i1):
+        ev = _events(200, 0.01)
+        return from_arrays(np.full(200, 99.0)[i0:i1], ev.y[i0:i1], ev.t[i0:i1], ev.p[i0:i1], SIZE)
+
+
+def test_events_outside_the_sensor_stop_the_run_and_keep_parts(tmp_path):
+    out = tmp_path / "r.h5"
+    with pytest.raises(DriverError, match="outside the sensor 48x64"):
+        run_windows(fake_solver, _WrongSizeSource(), [Window(0.0, 1.0, 0, 200)], out, progress=False)
+    assert not out.exists() and parts_dir_for(out).exists()
+
+
+def test_with_the_patch_flow_solver(tmp_path):
+    ev = _events(1200, 0.06, seed=3)
+    windows = windows_by_time(ev, 0.03)
+    config = PatchFlowConfig(patch_size=16)
+    out = tmp_path / "pf.h5"
+    run_windows(
+        partial(solve_patch_flow, config=config),
+        InMemorySource(ev),
+        windows,
+        out,
+        min_events=config.min_events,
+        progress=False,
+        attrs={"solver": config.to_attrs()},
+    )
+    r = read_result(out)
+    assert r.flow_px_per_s.shape == (len(windows), 2, *SIZE) and r.status == ("ok",) * len(windows)
+    assert np.all(np.isfinite(r.loss_before)) and np.all(r.num_events == [w.e1 - w.e0 for w in windows])

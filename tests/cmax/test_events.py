@@ -1,0 +1,348 @@
+"""cmax.events: constructors, converters, slicing, windows, and bad input (each an EventsError)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cmax import events as E
+from cmax.events import Events, EventsError
+
+DATA = Path(__file__).resolve().parents[1] / "data" / "davis346_sample.npz"
+
+
+def _arrays(n: int = 10, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(0, 30, n)
+    y = rng.uniform(0, 20, n)
+    t = np.sort(rng.uniform(0, 1, n))
+    p = rng.choice([-1, 1], n)
+    return x, y, t, p
+
+
+def _check_dtypes(ev: Events) -> None:
+    assert ev.x.dtype == np.float32 and ev.y.dtype == np.float32
+    assert ev.t.dtype == np.float64 and ev.p.dtype == np.int8
+    assert set(np.unique(ev.p)).issubset({-1, 1})
+
+
+# ---------------------------------------------------------------- constructors
+
+
+def test_from_arrays_converts_and_is_read_only():
+    x, y, t, p = _arrays()
+    ev = E.from_arrays(x, y, t, p, sensor_size=(20, 30))
+    _check_dtypes(ev)
+    assert len(ev) == 10 and ev.sensor_size == (20, 30)
+    np.testing.assert_array_equal(ev.x, x.astype(np.float32))
+    np.testing.assert_array_equal(ev.t, t)
+    np.testing.assert_array_equal(ev.p, p)
+    assert ev.duration_s == pytest.approx(t[-1] - t[0])
+    with pytest.raises(ValueError):
+        ev.x[0] = 1.0  # read-only
+    with pytest.raises(AttributeError):
+        ev.x = ev.y  # frozen
+    assert "n=10" in repr(ev)
+
+
+def test_from_arrays_time_units():
+    t_us = np.array([1_000_000, 1_000_250, 1_002_000], dtype=np.int64)
+    ev = E.from_arrays([0, 1, 2], [0, 0, 0], t_us, [1, 0, 1])
+    np.testing.assert_allclose(ev.t, [1.0, 1.00025, 1.002], rtol=0, atol=1e-12)  # integer t = microseconds
+    np.testing.assert_array_equal(ev.p, [1, -1, 1])
+    ev_ms = E.from_arrays([0, 1], [0, 0], np.array([5, 7]), [1, 1], time_unit="ms")
+    np.testing.assert_allclose(ev_ms.t, [0.005, 0.007])
+    ev_ns = E.from_arrays([0], [0], np.array([3_000_000_000]), [1], time_unit="ns")
+    assert ev_ns.t[0] == pytest.approx(3.0)
+    ev_s = E.from_arrays([0], [0], np.array([2.5]), [1])  # floating t = seconds
+    assert ev_s.t[0] == 2.5
+    with pytest.raises(EventsError, match="unknown time unit"):
+        E.from_arrays([0], [0], [1], [1], time_unit="minutes")
+
+
+def test_from_mvsec():
+    x, y, t, p = _arrays(8)
+    arr = np.stack([x, y, t, p.astype(float)], axis=1)
+    ev = E.from_mvsec(arr, sensor_size=(20, 30))
+    _check_dtypes(ev)
+    np.testing.assert_array_equal(ev.t, t)
+    np.testing.assert_array_equal(ev.p, p)
+    np.testing.assert_allclose(ev.y, y.astype(np.float32))
+    assert E.from_mvsec(arr).sensor_size == (260, 346)  # the DAVIS 346 default
+    with pytest.raises(EventsError, match=r"shape \(N, 4\)"):
+        E.from_mvsec(arr[:, :3])
+    with pytest.raises(EventsError, match=r"shape \(N, 4\)"):
+        E.from_mvsec(arr.ravel())
+
+
+@pytest.mark.parametrize("pol_dtype, pol_values", [
+    (np.bool_, [True, False, True, True]),
+    (np.uint8, [1, 0, 1, 1]),
+    (np.int8, [1, -1, 1, 1]),
+    (np.int16, [1, -1, 1, 1]),
+])
+def test_from_structured_polarity_encodings(pol_dtype, pol_values):
+    dtype = np.dtype([("t", np.int64), ("x", np.uint16), ("y", np.uint16), ("p", pol_dtype)])
+    arr = np.zeros(4, dtype=dtype)
+    arr["t"] = [100, 200, 200, 350]  # integer microseconds
+    arr["x"] = [0, 5, 9, 3]
+    arr["y"] = [1, 2, 3, 4]
+    arr["p"] = pol_values
+    ev = E.from_structured(arr, sensor_size=(5, 10))
+    _check_dtypes(ev)
+    np.testing.assert_array_equal(ev.p, [1, -1, 1, 1])
+    np.testing.assert_allclose(ev.t, [100e-6, 200e-6, 200e-6, 350e-6], rtol=1e-12)
+    np.testing.assert_array_equal(ev.x, [0, 5, 9, 3])
+
+
+def test_from_structured_aliases_and_errors():
+    dtype = np.dtype([("timestamp", np.float64), ("x", np.float32), ("y", np.float32), ("polarity", np.int8)])
+    arr = np.zeros(2, dtype=dtype)
+    arr["timestamp"] = [0.5, 0.6]
+    arr["polarity"] = [1, -1]
+    ev = E.from_structured(arr)
+    np.testing.assert_array_equal(ev.t, [0.5, 0.6])
+    np.testing.assert_array_equal(ev.p, [1, -1])
+    no_p = np.zeros(2, dtype=[("t", np.float64), ("x", np.float32), ("y", np.float32)])
+    with pytest.raises(EventsError, match="lacks field 'p'"):
+        E.from_structured(no_p)
+    with pytest.raises(EventsError, match="structured array"):
+        E.from_structured(np.zeros((3, 4)))
+
+
+def test_npz_round_trip(tmp_path):
+    x, y, t, p = _arrays(12, seed=3)
+    path = tmp_path / "ev.npz"
+    np.savez(path, t=(t * 1e6).astype(np.int64), x=x.astype(np.float32), y=y.astype(np.float32),
+             p=(p > 0), sensor_size=np.array([20, 30]))
+    ev = E.load_npz(path)
+    _check_dtypes(ev)
+    assert ev.sensor_size == (20, 30)
+    np.testing.assert_array_equal(ev.x, x.astype(np.float32))
+    np.testing.assert_array_equal(ev.p, p)
+    np.testing.assert_allclose(ev.t, (t * 1e6).astype(np.int64) * 1e-6, rtol=0, atol=1e-12)
+    # height / width entries are used too; an explicit sensor_size wins
+    path2 = tmp_path / "ev2.npz"
+    np.savez(path2, t=t, x=x, y=y, p=p, height=np.array(20), width=np.array(30))
+    assert E.load_npz(path2).sensor_size == (20, 30)
+    assert E.load_npz(path2, sensor_size=(25, 35)).sensor_size == (25, 35)
+    np.testing.assert_array_equal(E.load_npz(path2).t, t)
+
+
+def test_bundled_davis346_sample():
+    ev = E.load_npz(DATA, sensor_size=(260, 346))
+    assert len(ev) == 78830
+    _check_dtypes(ev)
+    assert set(np.unique(ev.p)) == {-1, 1}
+    assert ev.x.min() >= 0 and ev.x.max() <= 345 and ev.y.max() <= 259
+    assert np.all(np.diff(ev.t) >= 0)
+    assert 2.0 < ev.duration_s < 2.5  # about 2.36 s of recording
+    assert np.all(ev.x == np.round(ev.x))  # raw sensor events sit on pixel centres
+
+
+# ---------------------------------------------------------------- slicing and windows
+
+
+def test_slice_index_and_time():
+    t = np.array([0.0, 0.1, 0.1, 0.2, 0.3, 0.5])
+    n = t.size
+    ev = E.from_arrays(np.arange(n), np.zeros(n), t, np.ones(n))
+    np.testing.assert_array_equal(ev.slice_index(1, 4).t, [0.1, 0.1, 0.2])
+    assert len(ev.slice_index(-5, 100)) == n and len(ev.slice_index(4, 2)) == 0
+    # half open: [0.1, 0.3) holds the two events at 0.1 and the one at 0.2, not the one at 0.3
+    np.testing.assert_array_equal(ev.slice_time(0.1, 0.3).t, [0.1, 0.1, 0.2])
+    np.testing.assert_array_equal(ev.slice_time(0.1, 0.3).x, [1, 2, 3])
+    assert len(ev.slice_time(0.3, 0.3)) == 0
+    assert len(ev.slice_time(-1, 0.0)) == 0 and len(ev.slice_time(0.0, 10)) == n
+    # consecutive windows never share an event
+    assert len(ev.slice_time(0.0, 0.2)) + len(ev.slice_time(0.2, 0.6)) == n
+    with pytest.raises(EventsError, match="before its start"):
+        ev.slice_time(0.3, 0.1)
+    with pytest.raises(EventsError, match="finite"):
+        ev.slice_time(0.0, np.nan)
+
+
+def test_windows_by_count():
+    n = 10
+    ev = E.from_arrays(np.zeros(n), np.zeros(n), np.arange(n) * 0.1, np.ones(n))
+    assert ev.windows_by_count(4) == [(0, 4), (4, 8), (8, 10)]
+    assert ev.windows_by_count(5) == [(0, 5), (5, 10)]
+    assert ev.windows_by_count(100) == [(0, 10)]
+    assert ev.slice_index(0, 0).windows_by_count(3) == []
+    with pytest.raises(EventsError, match=">= 1"):
+        ev.windows_by_count(0)
+
+
+def test_windows_by_time():
+    t = np.array([1.0, 1.05, 1.2, 1.25, 1.49])
+    ev = E.from_arrays(np.zeros(5), np.zeros(5), t, np.ones(5))
+    wins = ev.windows_by_time(0.2)
+    assert len(wins) == 3
+    np.testing.assert_allclose(wins, [(1.0, 1.2), (1.2, 1.4), (1.4, 1.6)])
+    assert [len(ev.slice_time(a, b)) for a, b in wins] == [2, 2, 1]
+    assert ev.slice_index(0, 0).windows_by_time(0.1) == []
+    for bad in (0.0, -1.0, np.inf, np.nan):
+        with pytest.raises(EventsError, match="positive"):
+            ev.windows_by_time(bad)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_windows_by_time_cover_every_event_once(seed):
+    # the last event exactly k windows after the first (a common case with integer-microsecond data):
+    # (t_last - t0) / w can round to just below k while t0 + k w rounds to t_last, so a window count of
+    # floor(.) + 1 would end the last window exactly at the last event and drop it (half-open windows)
+    rng = np.random.default_rng(seed)
+    for _ in range(200):
+        w = rng.uniform(0.001, 1.0)
+        k = int(rng.integers(1, 6))
+        t0 = rng.uniform(0.0, 1e4)
+        t = np.sort(np.concatenate([[t0], t0 + rng.uniform(0.0, k * w, 5), [t0 + k * w]]))
+        ev = E.from_arrays(np.zeros(t.size), np.zeros(t.size), t, np.ones(t.size))
+        wins = ev.windows_by_time(w)
+        assert sum(len(ev.slice_time(a, b)) for a, b in wins) == t.size, (t0, w, k)
+        assert len(ev.slice_time(*wins[-1])) > 0  # no empty trailing window
+        assert all(b == pytest.approx(a + w) for a, b in wins)
+
+
+def test_windows_by_time_failing_case():
+    # found by the test above: (t_last - t0) / w = 0.9999999999982934 but t0 + w == t_last
+    t0, w = 5803.323859868507, 0.09166229257350278
+    t = np.array([t0, t0 + w])
+    ev = E.from_arrays(np.zeros(2), np.zeros(2), t, np.ones(2))
+    wins = ev.windows_by_time(w)
+    assert sum(len(ev.slice_time(a, b)) for a, b in wins) == 2
+
+
+def test_normalised_time():
+    np.testing.assert_allclose(E.normalised_time(np.array([2.0, 2.5, 3.0]), 2.0, 3.0), [0.0, 0.5, 1.0])
+    with pytest.raises(EventsError, match="zero_duration"):
+        E.normalised_time(np.array([1.0]), 1.0, 1.0)
+
+
+# ---------------------------------------------------------------- bad input
+
+
+@pytest.mark.parametrize("field", ["x", "y", "t"])
+@pytest.mark.parametrize("value", [np.nan, np.inf, -np.inf])
+def test_non_finite_values(field, value):
+    x, y, t, p = _arrays()
+    arrays = {"x": x.copy(), "y": y.copy(), "t": t.copy()}
+    arrays[field][-1] = value
+    with pytest.raises(EventsError, match=f"'{field}' holds 1 NaN/inf"):
+        E.from_arrays(arrays["x"], arrays["y"], arrays["t"], p)
+
+
+@pytest.mark.parametrize("value", [np.nan, np.inf])
+def test_non_finite_polarity(value):
+    x, y, t, p = _arrays()
+    pf = p.astype(float)
+    pf[3] = value
+    with pytest.raises(EventsError, match="polarity holds NaN/inf"):
+        E.from_arrays(x, y, t, pf)
+
+
+def test_unsorted_time():
+    x, y, t, p = _arrays()
+    t = t.copy()
+    t[[2, 5]] = t[[5, 2]]
+    with pytest.raises(EventsError, match=r"not sorted: t\[2\]"):
+        E.from_arrays(x, y, t, p)
+
+
+@pytest.mark.parametrize("field, value", [("x", 30.0), ("x", -0.6), ("y", 19.6), ("y", -3.0)])
+def test_coordinates_outside_sensor(field, value):
+    x, y, t, p = _arrays()
+    arrays = {"x": x.copy(), "y": y.copy()}
+    arrays[field][0] = value
+    with pytest.raises(EventsError, match=r"outside the sensor 20x30"):
+        E.from_arrays(arrays["x"], arrays["y"], t, p, sensor_size=(20, 30))
+    # half a pixel outside is still a valid (rectified) coordinate
+    ok = {"x": x.copy(), "y": y.copy()}
+    ok["x"][0], ok["y"][0] = 29.5, -0.5
+    assert len(E.from_arrays(ok["x"], ok["y"], t, p, sensor_size=(20, 30))) == 10
+
+
+def test_bad_sensor_size():
+    x, y, t, p = _arrays()
+    with pytest.raises(EventsError, match="sensor_size"):
+        E.from_arrays(x, y, t, p, sensor_size=(0, 30))
+
+
+@pytest.mark.parametrize("pol", [[0, 2, 0, 2], [-1, 0, 1, 1], [1, 1, 3, 1], [0.5, 1, 1, 1]])
+def test_bad_polarity_encoding(pol):
+    with pytest.raises(EventsError, match="not one of the encodings"):
+        E.from_arrays([0, 1, 2, 3], [0, 0, 0, 0], [0.0, 0.1, 0.2, 0.3], pol)
+
+
+def test_wrong_shapes_and_lengths():
+    x, y, t, p = _arrays()
+    with pytest.raises(EventsError, match="'x' must be 1-D"):
+        E.from_arrays(x.reshape(2, 5), y, t, p)
+    with pytest.raises(EventsError, match="'p' must be 1-D"):
+        E.from_arrays(x, y, t, p.reshape(5, 2))
+    with pytest.raises(EventsError, match="different lengths"):
+        E.from_arrays(x, y[:-1], t, p)
+    with pytest.raises(EventsError, match="different lengths"):
+        E.from_arrays(x, y, t, p[:3])
+
+
+def test_non_numeric_dtypes():
+    x, y, t, p = _arrays(3)
+    with pytest.raises(EventsError, match="'x' has a non-numeric dtype"):
+        E.from_arrays(np.array(["a", "b", "c"]), y, t, p)
+    with pytest.raises(EventsError, match="'y' has a non-numeric dtype"):
+        E.from_arrays(x, np.array([True, False, True]), t, p)
+    with pytest.raises(EventsError, match="time has a non-numeric dtype"):
+        E.from_arrays(x, y, np.array(["0", "1", "2"]), p)
+    with pytest.raises(EventsError, match="polarity has a non-numeric dtype"):
+        E.from_arrays(x, y, t, np.array(["+", "-", "+"]))
+
+
+def test_npz_missing_field(tmp_path):
+    path = tmp_path / "no_p.npz"
+    np.savez(path, t=np.arange(3), x=np.zeros(3), y=np.zeros(3))
+    with pytest.raises(EventsError, match=r"missing array\(s\) \['p'\]"):
+        E.load_npz(path)
+
+
+def test_npz_bad_data_names_the_file(tmp_path):
+    path = tmp_path / "unsorted.npz"
+    np.savez(path, t=np.array([3, 1, 2]), x=np.zeros(3), y=np.zeros(3), p=np.ones(3))
+    with pytest.raises(EventsError, match=r"unsorted\.npz: timestamps are not sorted"):
+        E.load_npz(path)
+
+
+def test_npz_truncated_and_corrupt(tmp_path):
+    good = tmp_path / "good.npz"
+    np.savez(good, t=np.arange(100), x=np.zeros(100), y=np.zeros(100), p=np.ones(100))
+    truncated = tmp_path / "truncated.npz"
+    truncated.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
+    with pytest.raises(EventsError, match=r"truncated\.npz: cannot read as \.npz"):
+        E.load_npz(truncated)
+    garbage = tmp_path / "garbage.npz"
+    garbage.write_bytes(bytes(np.random.default_rng(0).integers(0, 256, 500, dtype=np.uint8)))
+    with pytest.raises(EventsError, match=r"garbage\.npz: cannot read as \.npz"):
+        E.load_npz(garbage)
+    with pytest.raises(EventsError, match="no such file"):
+        E.load_npz(tmp_path / "absent.npz")
+
+
+def test_direct_construction_validates():
+    x, y, t, p = _arrays(4)
+    x32, y32, p8 = x.astype(np.float32), y.astype(np.float32), p.astype(np.int8)
+    ok = Events(x32, y32, t, p8, (20, 30))
+    assert len(ok) == 4
+    with pytest.raises(EventsError, match="'x' must be float32, got float64"):
+        Events(x, y32, t, p8)
+    with pytest.raises(EventsError, match="'t' must be float64, got float32"):
+        Events(x32, y32, t.astype(np.float32), p8)
+    with pytest.raises(EventsError, match="'p' must be int8, got int64"):
+        Events(x32, y32, t, p)
+    with pytest.raises(EventsError, match="must be a numpy array"):
+        Events(list(x32), y32, t, p8)
+    with pytest.raises(EventsError, match="polarity must be -1 or \\+1"):
+        Events(x32, y32, t, np.zeros(4, np.int8))
+    with pytest.raises(EventsError, match="different lengths"):
+        Events(x32, y32[:3], t, p8)

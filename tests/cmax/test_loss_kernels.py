@@ -1,0 +1,349 @@
+"""cmax.loss_kernels: warp, splat (+ vjp), timestamp images and the timestamp loss (paper eqs. 4-8).
+
+Values against tests/naive.py, gradients against central finite differences, hand-computed cases, and
+hypothesis properties (event order, integer shifts, the true flow of synthetic events is the best).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from cmax.loss_kernels import (
+    TimestampLoss,
+    polarity_channel,
+    splat,
+    splat_vjp,
+    timestamp_images,
+    timestamp_loss,
+    warp,
+)
+from tests import naive
+
+H, W = 8, 10
+FD_STEP = 1e-6
+
+
+def _window(seed: int, n: int = 30, integer: bool = False, margin: float = 1.5, flow: float = 3.0):
+    """Random events (some near or beyond the border), random per-event flow in px per window."""
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(-margin, W - 1 + margin, n)
+    y = rng.uniform(-margin, H - 1 + margin, n)
+    if integer:
+        x, y = np.round(x), np.round(y)
+    tau = rng.uniform(0, 1, n)
+    pol = rng.integers(0, 2, n)
+    u = rng.uniform(-flow, flow, n)
+    v = rng.uniform(-flow, flow, n)
+    return x, y, tau, pol, u, v
+
+
+# ---------------------------------------------------------------- warp, polarity, splat
+
+
+def test_warp_hand_computed():
+    xw, yw = warp([1.0, 2.0], [3.0, 4.0], [0.25, 1.0], [4.0, -2.0], [8.0, 1.0], tau_ref=0.75)
+    np.testing.assert_allclose(xw, [1.0 + 0.5 * 4.0, 2.0 + (-0.25) * (-2.0)])
+    np.testing.assert_allclose(yw, [3.0 + 0.5 * 8.0, 4.0 - 0.25 * 1.0])
+    assert xw.dtype == np.float64
+
+
+def test_polarity_channel():
+    np.testing.assert_array_equal(polarity_channel(np.array([1, -1, 1, -1], np.int8)), [0, 1, 0, 1])
+    np.testing.assert_array_equal(polarity_channel([True, False]), [0, 1])
+    assert polarity_channel([1]).dtype == np.int64
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("integer", [False, True])
+def test_splat_matches_naive(seed, integer):
+    x, y, _, pol, _, _ = _window(seed, n=40, integer=integer)
+    rng = np.random.default_rng(100 + seed)
+    weight = rng.uniform(-2, 2, x.size)
+    got = splat(x, y, (H, W), channel=pol, weight=weight, num_channels=2)
+    want = naive.splat(x, y, H, W, channel=pol, weight=weight, num_channels=2)
+    assert got.shape == (2, H, W)
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+    plain = splat(x, y, (H, W))
+    np.testing.assert_allclose(plain, naive.splat(x, y, H, W), rtol=1e-12, atol=1e-12)
+    assert plain.sum() < x.size - 1  # some weight really fell outside
+
+
+def test_splat_drops_weight_outside():
+    # x = -0.25: 0.75 on column 0, the 0.25 left of it is dropped (not wrapped to column W-1)
+    img = splat([-0.25, W - 0.5, 3.0, -1.0, 4.0], [2.0, 5.0, -0.5, 3.0, H + 0.0], (H, W))[0]
+    want = np.zeros((H, W))
+    want[2, 0] = 0.75
+    want[5, W - 1] = 0.5
+    want[0, 3] = 0.5
+    np.testing.assert_allclose(img, want, atol=1e-15)
+    assert splat([-1e6, 1e6], [0.0, 0.0], (H, W)).sum() == 0.0
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_splat_vjp_finite_differences(seed):
+    x, y, _, pol, _, _ = _window(seed, n=25)
+    rng = np.random.default_rng(seed + 7)
+    grad_img = rng.normal(size=(2, H, W))
+    weight = rng.uniform(0.5, 2.0, x.size)
+    gx, gy = splat_vjp(x, y, grad_img, channel=pol, weight=weight)
+
+    def f(xx, yy):
+        return float((grad_img * naive.splat(xx, yy, H, W, channel=pol, weight=weight, num_channels=2)).sum())
+
+    for i in range(x.size):
+        e = np.zeros(x.size)
+        e[i] = FD_STEP
+        assert np.floor(x[i] + FD_STEP) == np.floor(x[i] - FD_STEP)
+        assert np.floor(y[i] + FD_STEP) == np.floor(y[i] - FD_STEP)
+        fx = (f(x + e, y) - f(x - e, y)) / (2 * FD_STEP)
+        fy = (f(x, y + e) - f(x, y - e)) / (2 * FD_STEP)
+        assert gx[i] == pytest.approx(fx, rel=1e-6, abs=1e-7)
+        assert gy[i] == pytest.approx(fy, rel=1e-6, abs=1e-7)
+    assert np.abs(gx).max() > 0.1
+    # a 2-D grad image is taken as one channel
+    g2x, _ = splat_vjp(x, y, grad_img[0])
+    g1x, _ = splat_vjp(x, y, grad_img[:1])
+    np.testing.assert_array_equal(g2x, g1x)
+
+
+def test_splat_bad_input():
+    with pytest.raises(ValueError, match="yw has 2 entries, expected 3"):
+        splat([0, 1, 2], [0, 1], (H, W))
+    with pytest.raises(ValueError, match="xw must be 1-D"):
+        splat(np.zeros((2, 2)), np.zeros(4), (H, W))
+    with pytest.raises(ValueError, match=r"channel must hold channel indices in \[0, 2\)"):
+        splat([0.0], [0.0], (H, W), channel=[2], num_channels=2)
+
+
+# ---------------------------------------------------------------- timestamp images and loss values
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("tau_ref", [0.0, 0.4, 1.0])
+def test_timestamp_images_match_naive(seed, tau_ref):
+    x, y, tau, pol, u, v = _window(seed)
+    s1, tmap = timestamp_images(x, y, tau, pol, u, v, tau_ref, (H, W), eps=1e-3)
+    ns1, ntmap = naive.timestamp_images(x, y, tau, pol, u, v, tau_ref, H, W, eps=1e-3)
+    assert s1.shape == tmap.shape == (2, H, W)
+    np.testing.assert_allclose(s1, ns1, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(tmap, ntmap, rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+@pytest.mark.parametrize("integer", [False, True])
+@pytest.mark.parametrize("normalize", [False, True])
+@pytest.mark.parametrize("tau_refs", [(0.0, 1.0), (0.0, 0.5, 1.0), (0.3,)])
+def test_timestamp_loss_matches_naive(seed, integer, normalize, tau_refs):
+    x, y, tau, pol, u, v = _window(seed, integer=integer)
+    if integer:
+        u, v = np.round(u), np.round(v)  # warped coordinates then often land on integers too
+    for eps in (1e-9, 0.1):
+        got = timestamp_loss(x, y, tau, pol, u, v, (H, W), tau_refs, eps=eps, normalize=normalize, grad=False)
+        want = naive.timestamp_loss(x, y, tau, pol, u, v, H, W, tau_refs, eps=eps, normalize=normalize)
+        assert got == pytest.approx(want, rel=1e-10, abs=1e-12)
+        assert want > 0
+
+
+def test_timestamp_loss_per_reference_and_object_reuse():
+    fn = TimestampLoss((H, W), tau_refs=(0.0, 0.5, 1.0), eps=1e-6, normalize=True)
+    a = _window(0, n=10)
+    b = _window(1, n=300)  # more events than the initial touched list holds per cell
+    first = fn(*a, grad=False)
+    np.testing.assert_allclose(fn.last_losses, naive.timestamp_loss_per_ref(*a, H, W, (0.0, 0.5, 1.0), 1e-6),
+                               rtol=1e-10)
+    loss_b, gu_b, gv_b = fn(*b)
+    assert loss_b == pytest.approx(naive.timestamp_loss(*b, H, W, (0.0, 0.5, 1.0), 1e-6), rel=1e-10)
+    # the workspace is left clean: the same call again, and a fresh object, give identical results
+    assert fn(*a, grad=False) == first
+    fresh = TimestampLoss((H, W), tau_refs=(0.0, 0.5, 1.0), eps=1e-6)(*b)
+    assert fresh[0] == loss_b
+    np.testing.assert_array_equal(fresh[1], gu_b)
+    np.testing.assert_array_equal(fresh[2], gv_b)
+
+
+def test_grad_flag():
+    x, y, tau, pol, u, v = _window(3)
+    loss, gu, gv = timestamp_loss(x, y, tau, pol, u, v, (H, W))
+    assert timestamp_loss(x, y, tau, pol, u, v, (H, W), grad=False) == loss
+    assert gu.shape == gv.shape == (x.size,) and gu.dtype == np.float64
+
+
+def test_timestamp_loss_hand_computed():
+    # two events on the same pixel, same polarity, zero flow: T = (0.2 + 0.6) / 2 at both references
+    args = ([3.0, 3.0], [2.0, 2.0], [0.2, 0.6], [0, 0], [0.0, 0.0], [0.0, 0.0], (H, W))
+    assert timestamp_loss(*args, eps=0.0, normalize=False, grad=False) == pytest.approx(2 * 0.4 ** 2)
+    assert timestamp_loss(*args, eps=0.0, normalize=True, grad=False) == pytest.approx(2 * 0.4 ** 2)
+    # eps enters the denominator: T = 0.8 / (2 + eps)
+    assert timestamp_loss(*args, eps=0.5, normalize=False, grad=False) == pytest.approx(2 * (0.8 / 2.5) ** 2)
+    # opposite polarities: separate images, two cells
+    args = ([3.0, 3.0], [2.0, 2.0], [0.2, 0.6], [0, 1], [0.0, 0.0], [0.0, 0.0], (H, W))
+    assert timestamp_loss(*args, eps=0.0, normalize=False, grad=False) == pytest.approx(2 * (0.04 + 0.36))
+    assert timestamp_loss(*args, eps=0.0, normalize=True, grad=False) == pytest.approx(0.04 + 0.36)
+    # one event half way between two pixels: T = tau on both, Z = 2
+    args = ([3.5], [2.0], [0.3], [0], [0.0], [0.0], (H, W))
+    assert timestamp_loss(*args, eps=0.0, normalize=False, grad=False) == pytest.approx(2 * 2 * 0.09)
+    assert timestamp_loss(*args, eps=0.0, normalize=True, grad=False) == pytest.approx(2 * 0.09)
+    # flow moves the event at tau = 0.5 by -u/2 at tau_ref 0 and +u/2 at tau_ref 1, out of the image at 1
+    args = ([0.0], [2.0], [0.5], [0], [4.0], [0.0], (H, W))
+    assert timestamp_loss(*args, tau_refs=(0.0,), eps=0.0, grad=False) == 0.0  # x' = -2: outside
+    assert timestamp_loss(*args, tau_refs=(1.0,), eps=0.0, grad=False) == pytest.approx(0.25)  # x' = 2
+    # no events: zero loss, empty gradient
+    loss, gu, gv = timestamp_loss([], [], [], [], [], [], (H, W))
+    assert loss == 0.0 and gu.size == 0 and gv.size == 0
+
+
+def test_timestamp_loss_weight_outside_is_dropped():
+    # x' = -0.5 at both references: half the weight on column 0, the other half dropped, not wrapped to W-1
+    x, y, tau, pol = [-0.5, 4.0], [3.0, 5.0], [0.4, 0.9], [0, 1]
+    shape = (H, W)
+    for tr in (0.0, 1.0):
+        s1, tmap = timestamp_images(x, y, tau, pol, [0.0, 0.0], [0.0, 0.0], tr, shape, eps=0.0)
+        assert s1[0, 3, 0] == 0.5 and s1[0].sum() == 0.5 and s1[:, :, W - 1].sum() == 0.0
+        assert tmap[0, 3, 0] == pytest.approx(0.4)
+    loss = timestamp_loss(x, y, tau, pol, [0.0, 0.0], [0.0, 0.0], shape, eps=0.0, normalize=False, grad=False)
+    assert loss == pytest.approx(2 * (0.4 ** 2 + 0.9 ** 2))
+    normalized = timestamp_loss(x, y, tau, pol, [0.0, 0.0], [0.0, 0.0], shape, eps=0.0, grad=False)
+    assert normalized == pytest.approx(2 * (0.4 ** 2 + 0.9 ** 2) / 2)  # Z = 2 cells per reference
+
+
+def test_zero_flow_is_discontinuous_on_integer_coordinates():
+    # the DESIGN note's trap: at zero flow each event lights one pixel; a tiny flow spills weight into empty
+    # neighbours whose T jumps to the event's tau, so the loss jumps (the solver must not start there)
+    x, y, tau, pol, _, _ = _window(5, n=60, integer=True, margin=0.0)
+    zero = np.zeros(x.size)
+    at_zero = timestamp_loss(x, y, tau, pol, zero, zero, (H, W), normalize=False, grad=False)
+    nudged = timestamp_loss(x, y, tau, pol, zero + 1e-9, zero + 1e-9, (H, W), normalize=False, grad=False)
+    assert nudged - at_zero > 0.1
+
+
+def test_timestamp_loss_bad_input():
+    x, y, tau, pol, u, v = _window(0, n=5)
+    bad_u = u.copy()
+    bad_u[2] = np.nan
+    with pytest.raises(ValueError, match="u holds NaN/inf"):
+        timestamp_loss(x, y, tau, pol, bad_u, v, (H, W))
+    with pytest.raises(ValueError, match=r"polarity_channel"):
+        timestamp_loss(x, y, tau, pol * 2 - 1, u, v, (H, W))  # -1/+1 instead of channels
+    with pytest.raises(ValueError, match="tau has 4 entries, expected 5"):
+        timestamp_loss(x, y, tau[:4], pol, u, v, (H, W))
+    with pytest.raises(ValueError, match="image shape must be positive"):
+        timestamp_loss(x, y, tau, pol, u, v, (0, W))
+    with pytest.raises(ValueError, match="at least one reference"):
+        timestamp_loss(x, y, tau, pol, u, v, (H, W), tau_refs=())
+    with pytest.raises(ValueError, match="eps must be >= 0"):
+        timestamp_loss(x, y, tau, pol, u, v, (H, W), eps=-1.0)
+
+
+# ---------------------------------------------------------------- gradients
+
+
+def _assert_no_crossing(x, y, tau, u, v, tau_refs, h):
+    """No event's warped coordinate crosses a pixel boundary when its u or v moves by +-h."""
+    for tr in tau_refs:
+        dt = tr - tau
+        for base, flow in ((x, u), (y, v)):
+            lo = np.floor(base + dt * (flow - h))
+            hi = np.floor(base + dt * (flow + h))
+            assert np.array_equal(lo, hi), "a finite-difference step crosses a pixel boundary"
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+@pytest.mark.parametrize("normalize", [False, True])
+@pytest.mark.parametrize("tau_refs", [(0.0, 1.0), (0.0, 0.5, 1.0)])
+@pytest.mark.parametrize("eps", [1e-9, 0.05])
+def test_timestamp_loss_gradient_finite_differences(seed, normalize, tau_refs, eps):
+    x, y, tau, pol, u, v = _window(seed, n=25)
+    _assert_no_crossing(x, y, tau, u, v, tau_refs, FD_STEP)
+    shape = (H, W)
+    loss, gu, gv = timestamp_loss(x, y, tau, pol, u, v, shape, tau_refs, eps=eps, normalize=normalize)
+    fn = TimestampLoss(shape, tau_refs, eps=eps, normalize=normalize)
+    fd_u = np.empty(x.size)
+    fd_v = np.empty(x.size)
+    for i in range(x.size):
+        e = np.zeros(x.size)
+        e[i] = FD_STEP
+        fd_u[i] = (fn(x, y, tau, pol, u + e, v, grad=False)
+                   - fn(x, y, tau, pol, u - e, v, grad=False)) / (2 * FD_STEP)
+        fd_v[i] = (fn(x, y, tau, pol, u, v + e, grad=False)
+                   - fn(x, y, tau, pol, u, v - e, grad=False)) / (2 * FD_STEP)
+    np.testing.assert_allclose(gu, fd_u, rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(gv, fd_v, rtol=1e-5, atol=1e-7)
+    assert np.abs(gu).max() > 1e-3 and np.abs(gv).max() > 1e-3  # the check is not vacuous
+
+
+def test_gradient_one_sided_at_integer_coordinates():
+    # event A at an integer pixel moves right (tau_ref = 1 > tau): its neighbour's cell is already lit by
+    # event B, so the right-hand derivative exists; the kernel uses the derivative of A's own cell
+    x = np.array([3.0, 4.0, 6.0])
+    y = np.array([2.0, 2.0, 5.0])
+    tau = np.array([0.2, 0.7, 0.4])
+    pol = np.array([0, 0, 1])
+    u = np.zeros(3)
+    v = np.zeros(3)
+    fn = TimestampLoss((H, W), tau_refs=(1.0,), eps=1e-9, normalize=False)
+    _, gu, _ = fn(x, y, tau, pol, u, v)
+    h = 1e-7
+    e = np.array([h, 0.0, 0.0])
+    right = (fn(x, y, tau, pol, u + e, v, grad=False) - fn(x, y, tau, pol, u, v, grad=False)) / h
+    assert gu[0] == pytest.approx(right, rel=1e-5)
+    assert abs(gu[0]) > 0.1
+    # hand value: B's cell gets weight a = 0.8 du of A: T_B = (0.7 + 0.2 a) / (1 + a), so
+    # dL/du = 2 T_B (dT_B/da) 0.8 = 2 * 0.7 * (0.2 - 0.7) * 0.8
+    assert gu[0] == pytest.approx(2 * 0.7 * (0.2 - 0.7) * 0.8, rel=1e-6)
+
+
+# ---------------------------------------------------------------- properties (hypothesis)
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), normalize=st.booleans(), n=st.integers(1, 60))
+def test_event_order_does_not_matter(seed, normalize, n):
+    x, y, tau, pol, u, v = _window(seed, n=n)
+    perm = np.random.default_rng(seed + 1).permutation(n)
+    refs = (0.0, 0.5, 1.0)
+    loss, gu, gv = timestamp_loss(x, y, tau, pol, u, v, (H, W), refs, normalize=normalize)
+    loss_p, gu_p, gv_p = timestamp_loss(x[perm], y[perm], tau[perm], pol[perm], u[perm], v[perm], (H, W),
+                                        refs, normalize=normalize)
+    assert loss_p == pytest.approx(loss, rel=1e-12, abs=1e-14)
+    np.testing.assert_allclose(gu_p, gu[perm], rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(gv_p, gv[perm], rtol=1e-9, atol=1e-12)
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), dx=st.integers(-4, 4), dy=st.integers(-4, 4), normalize=st.booleans())
+def test_integer_shift_does_not_change_the_loss(seed, dx, dy, normalize):
+    # events well inside a 20 x 24 image (margin 7 > |shift| + |flow| + 1): nothing leaves it
+    rng = np.random.default_rng(seed)
+    n, h, w = 40, 20, 24
+    x = rng.uniform(7, w - 8, n)
+    y = rng.uniform(7, h - 8, n)
+    tau = rng.uniform(0, 1, n)
+    pol = rng.integers(0, 2, n)
+    u = rng.uniform(-2, 2, n)
+    v = rng.uniform(-2, 2, n)
+    refs = (0.0, 1.0)
+    loss, gu, gv = timestamp_loss(x, y, tau, pol, u, v, (h, w), refs, normalize=normalize)
+    loss_s, gu_s, gv_s = timestamp_loss(x + dx, y + dy, tau, pol, u, v, (h, w), refs, normalize=normalize)
+    assert loss_s == pytest.approx(loss, rel=1e-9)
+    np.testing.assert_allclose(gu_s, gu, rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(gv_s, gv, rtol=1e-6, atol=1e-9)
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), u=st.floats(-4, 4), v=st.floats(-4, 4),
+       angle=st.floats(0, 2 * np.pi), size=st.floats(2.0, 4.0), normalize=st.booleans())
+def test_true_flow_beats_perturbed_flow(seed, u, v, angle, size, normalize):
+    shape = (32, 32)
+    x, y, tau, pol = naive.synthetic_constant_flow(seed, u, v, shape)
+    ones = np.ones(x.size)
+
+    def loss(fu, fv):
+        return timestamp_loss(x, y, tau, pol, fu * ones, fv * ones, shape, (0.0, 1.0), normalize=normalize,
+                              grad=False)
+
+    true = loss(u, v)
+    wrong = loss(u + size * np.cos(angle), v + size * np.sin(angle))
+    assert true < wrong

@@ -1,0 +1,130 @@
+"""cmax.objectives: IWE variance / gradient magnitude losses against naive values and finite differences."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cmax.objectives import (
+    gradient_magnitude,
+    image_variance,
+    iwe,
+    iwe_gradient_magnitude_loss,
+    iwe_variance_loss,
+    multi_reference_loss,
+)
+from tests import naive
+
+H, W = 8, 10
+FD_STEP = 1e-6
+
+
+def _window(seed: int, n: int = 30):
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(-1.0, W, n)
+    y = rng.uniform(-1.0, H, n)
+    tau = rng.uniform(0, 1, n)
+    u = rng.uniform(-3, 3, n)
+    v = rng.uniform(-3, 3, n)
+    p = rng.choice([-1.0, 1.0], n)
+    return x, y, tau, u, v, p
+
+
+def _fd_flow(f, u, v, h=FD_STEP):
+    fd_u = np.empty(u.size)
+    fd_v = np.empty(v.size)
+    for i in range(u.size):
+        e = np.zeros(u.size)
+        e[i] = h
+        fd_u[i] = (f(u + e, v) - f(u - e, v)) / (2 * h)
+        fd_v[i] = (f(u, v + e) - f(u, v - e)) / (2 * h)
+    return fd_u, fd_v
+
+
+def _assert_no_crossing(x, y, tau, u, v, tau_refs, h=FD_STEP):
+    for tr in tau_refs:
+        dt = tr - tau
+        for base, flow in ((x, u), (y, v)):
+            assert np.array_equal(np.floor(base + dt * (flow - h)), np.floor(base + dt * (flow + h)))
+
+
+def test_image_measures_and_their_gradients():
+    rng = np.random.default_rng(0)
+    img = rng.normal(size=(5, 6))
+    value, grad = image_variance(img)
+    assert value == pytest.approx(np.var(img))
+    value_g, grad_g = gradient_magnitude(img)
+    want = (np.sum((img[:, 1:] - img[:, :-1]) ** 2) + np.sum((img[1:] - img[:-1]) ** 2)) / img.size
+    assert value_g == pytest.approx(want)
+    h = 1e-6
+    for measure, g in ((image_variance, grad), (gradient_magnitude, grad_g)):
+        for r, c in ((0, 0), (2, 3), (4, 5), (1, 5)):
+            e = np.zeros_like(img)
+            e[r, c] = h
+            fd = (measure(img + e)[0] - measure(img - e)[0]) / (2 * h)
+            assert g[r, c] == pytest.approx(fd, rel=1e-6, abs=1e-9)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+@pytest.mark.parametrize("signed", [False, True])
+def test_iwe_matches_naive(seed, signed):
+    x, y, tau, u, v, p = _window(seed)
+    pw = p if signed else None
+    got = iwe(x, y, tau, u, v, 0.3, (H, W), p=pw)
+    want = naive.splat(x + (0.3 - tau) * u, y + (0.3 - tau) * v, H, W, weight=pw)[0]
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("signed", [False, True])
+@pytest.mark.parametrize("tau_ref", [0.0, 0.5, 1.0])
+@pytest.mark.parametrize("objective, reference", [
+    (iwe_variance_loss, naive.iwe_variance_loss),
+    (iwe_gradient_magnitude_loss, naive.iwe_gradient_magnitude_loss),
+])
+def test_objective_values_and_gradients(seed, signed, tau_ref, objective, reference):
+    x, y, tau, u, v, p = _window(seed)
+    pw = p if signed else None
+    _assert_no_crossing(x, y, tau, u, v, (tau_ref,))
+    value, gu, gv = objective(x, y, tau, u, v, (H, W), tau_ref=tau_ref, p=pw)
+    assert value == pytest.approx(reference(x, y, tau, u, v, H, W, tau_ref=tau_ref, p=pw), rel=1e-10)
+    assert value < 0
+
+    def f(uu, vv):
+        return objective(x, y, tau, uu, vv, (H, W), tau_ref=tau_ref, p=pw)[0]
+
+    fd_u, fd_v = _fd_flow(f, u, v)
+    np.testing.assert_allclose(gu, fd_u, rtol=1e-5, atol=1e-8)
+    np.testing.assert_allclose(gv, fd_v, rtol=1e-5, atol=1e-8)
+    assert np.abs(gu).max() > 1e-3
+
+
+@pytest.mark.parametrize("objective", [iwe_variance_loss, iwe_gradient_magnitude_loss])
+def test_multi_reference(objective):
+    x, y, tau, u, v, p = _window(4)
+    refs = (0.0, 0.5, 1.0)
+    _assert_no_crossing(x, y, tau, u, v, refs)
+    value, gu, gv = multi_reference_loss(objective, x, y, tau, u, v, (H, W), tau_refs=refs, p=p)
+    parts = [objective(x, y, tau, u, v, (H, W), tau_ref=tr, p=p) for tr in refs]
+    assert value == pytest.approx(sum(part[0] for part in parts), rel=1e-12)
+
+    def f(uu, vv):
+        return multi_reference_loss(objective, x, y, tau, uu, vv, (H, W), tau_refs=refs, p=p)[0]
+
+    fd_u, fd_v = _fd_flow(f, u, v)
+    np.testing.assert_allclose(gu, fd_u, rtol=1e-5, atol=1e-8)
+    np.testing.assert_allclose(gv, fd_v, rtol=1e-5, atol=1e-8)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("objective", [iwe_variance_loss, iwe_gradient_magnitude_loss])
+def test_true_flow_is_sharpest(seed, objective):
+    u, v = 2.3, -1.7
+    x, y, tau, _ = naive.synthetic_constant_flow(seed, u, v)
+    ones = np.ones(x.size)
+    true = objective(x, y, tau, u * ones, v * ones, (32, 32))[0]
+    rng = np.random.default_rng(seed)
+    for angle in rng.uniform(0, 2 * np.pi, 4):
+        du, dv = 2 * np.cos(angle), 2 * np.sin(angle)
+        wrong = objective(x, y, tau, (u + du) * ones, (v + dv) * ones, (32, 32))[0]
+        assert true < wrong

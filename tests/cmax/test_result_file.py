@@ -1,0 +1,259 @@
+"""The result file: exact round trip, layout, atomic writing, validation errors, summary."""
+
+from __future__ import annotations
+
+import os
+
+import h5py
+import numpy as np
+import pytest
+
+from cmax.result_file import (
+    REQUIRED_KEYS,
+    ResultFileError,
+    ResultWriter,
+    SolveResult,
+    WindowRecord,
+    read_result,
+    read_window_flow,
+    summarize,
+    write_result,
+)
+
+H, W, K = 6, 5, 4
+
+
+def _result(seed: int = 0) -> SolveResult:
+    rng = np.random.default_rng(seed)
+    t0 = np.cumsum(rng.uniform(0.01, 0.02, K)) + 1.5e9
+    return SolveResult(
+        t0_s=t0,
+        t1_s=t0 + 0.03,
+        flow_px_per_s=rng.normal(size=(K, 2, H, W)).astype(np.float32),
+        loss_before=rng.uniform(1, 2, K),
+        loss_after=np.array([0.5, np.nan, 0.9, 1.2]),
+        seconds=rng.uniform(0, 1, K),
+        iterations=np.array([3, 0, 7, 11]),
+        num_events=np.array([100, 2, 300, 40]),
+        status=("ok", "too_few_events", "ok", "error: RuntimeError: b\u00e4d"),
+        sensor_size=(H, W),
+        event_i0=np.array([0, 100, 102, 402]),
+        event_i1=np.array([100, 102, 402, 442]),
+        extras={
+            "angular_velocity_rad_per_s": rng.normal(size=(K, 3)),
+            "patch_flow_px_per_s": rng.normal(size=(K, 2, 2, 3)).astype(np.float32),
+            "evaluations": np.array([4, -1, 9, 12]),
+        },
+        attrs={
+            "method": "patch_flow",
+            "solver": {"patch_size": 16, "tau_refs": [0.0, 1.0], "seed": None, "names": ["a", "b"]},
+            "source_file": "/x/y_data.hdf5",
+            "dt_frames": 1,
+        },
+    )
+
+
+def _assert_same(a: SolveResult, b: SolveResult) -> None:
+    for name in (
+        "t0_s",
+        "t1_s",
+        "flow_px_per_s",
+        "loss_before",
+        "loss_after",
+        "seconds",
+        "iterations",
+        "num_events",
+        "event_i0",
+        "event_i1",
+    ):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    assert a.status == b.status
+    assert a.sensor_size == b.sensor_size
+    assert a.attrs == b.attrs
+    assert sorted(a.extras) == sorted(b.extras)
+    for name in a.extras:
+        np.testing.assert_array_equal(a.extras[name], b.extras[name], err_msg=name)
+        assert a.extras[name].dtype == b.extras[name].dtype
+
+
+def test_round_trip_is_exact_and_layout_as_documented(tmp_path):
+    src = _result()
+    path = write_result(tmp_path / "r.h5", src)
+    back = read_result(path)
+    _assert_same(src, back)
+    assert back.ok.tolist() == [True, False, True, False]
+    assert len(back) == K
+    with h5py.File(path, "r") as f:
+        for key in REQUIRED_KEYS:
+            assert key in f
+        flow = f["flow_px_per_s"]
+        assert flow.dtype == np.float32 and flow.shape == (K, 2, H, W)
+        assert flow.chunks == (1, 2, H, W) and flow.compression == "lzf"
+        assert (
+            f["status"].dtype.kind == "O" and h5py.check_string_dtype(f["status"].dtype).encoding == "utf-8"
+        )
+        assert f["iterations"].dtype.kind == "i" and f["num_events"].dtype.kind == "i"
+        assert f["angular_velocity_rad_per_s"].shape == (K, 3)
+        # settings are also plain, flattened attributes
+        assert f.attrs["method"] == "patch_flow"
+        assert int(f.attrs["solver.patch_size"]) == 16
+        assert f.attrs["solver.seed"] == "None"
+        np.testing.assert_array_equal(f.attrs["solver.tau_refs"], [0.0, 1.0])
+        assert f.attrs["format"] == "cmax-result"
+    assert [p.name for p in tmp_path.iterdir()] == ["r.h5"]  # no temporary file left behind
+
+
+def test_read_without_flow_and_one_window(tmp_path):
+    src = _result(1)
+    path = write_result(tmp_path / "r.h5", src)
+    light = read_result(path, load_flow=False)
+    assert light.flow_px_per_s is None
+    np.testing.assert_array_equal(light.loss_before, src.loss_before)
+    np.testing.assert_array_equal(read_window_flow(path, 2), src.flow_px_per_s[2])
+    with pytest.raises(ResultFileError, match="window 4 outside"):
+        read_window_flow(path, 4)
+
+
+def test_streaming_writer_fills_extras_of_windows_without_them(tmp_path):
+    path = tmp_path / "s.h5"
+    with ResultWriter(
+        path,
+        2,
+        (H, W),
+        {"m": 1},
+        {"angular_velocity_rad_per_s": ((3,), np.float64), "evaluations": ((), np.int64)},
+    ) as writer:
+        writer.write(
+            1,
+            WindowRecord(
+                1.0,
+                2.0,
+                np.ones((2, H, W)),
+                1.0,
+                0.5,
+                0.1,
+                3,
+                10,
+                "ok",
+                0,
+                10,
+                {"angular_velocity_rad_per_s": [1.0, 2.0, 3.0], "evaluations": 7},
+            ),
+        )
+        writer.write(
+            0, WindowRecord(0.0, 1.0, np.zeros((2, H, W)), np.nan, np.nan, 0.0, 0, 1, "too_few_events")
+        )
+    r = read_result(path)
+    assert r.status == ("too_few_events", "ok")
+    np.testing.assert_array_equal(r.extras["angular_velocity_rad_per_s"][1], [1, 2, 3])
+    assert np.all(np.isnan(r.extras["angular_velocity_rad_per_s"][0]))
+    assert r.extras["evaluations"].tolist() == [-1, 7]
+    np.testing.assert_array_equal(r.flow_px_per_s[1], 1.0)
+
+
+def test_writer_errors_leave_nothing_behind(tmp_path):
+    path = tmp_path / "w.h5"
+    rec = WindowRecord(0.0, 1.0, np.zeros((2, H, W)), 1.0, 1.0, 0.0, 0, 5, "ok")
+    with pytest.raises(ResultFileError, match=r"windows \[1\] were never written"):
+        with ResultWriter(path, 2, (H, W)) as writer:
+            writer.write(0, rec)
+    with pytest.raises(ResultFileError, match="flow_px_per_s has shape"):
+        with ResultWriter(path, 1, (H, W)) as writer:
+            writer.write(0, WindowRecord(0.0, 1.0, np.zeros((2, H + 1, W)), 1.0, 1.0, 0.0, 0, 5, "ok"))
+    with pytest.raises(ResultFileError, match="not declared"):
+        with ResultWriter(path, 1, (H, W)) as writer:
+            writer.write(
+                0,
+                WindowRecord(
+                    0.0, 1.0, np.zeros((2, H, W)), 1.0, 1.0, 0.0, 0, 5, "ok", 0, 5, {"omega": np.zeros(3)}
+                ),
+            )
+    with pytest.raises(ResultFileError, match="expected \\(3,\\)"):
+        with ResultWriter(path, 1, (H, W), extra_specs={"omega": ((3,), float)}) as writer:
+            writer.write(
+                0,
+                WindowRecord(
+                    0.0, 1.0, np.zeros((2, H, W)), 1.0, 1.0, 0.0, 0, 5, "ok", 0, 5, {"omega": np.zeros(4)}
+                ),
+            )
+    with pytest.raises(ResultFileError, match="reserved"):
+        ResultWriter(path, 1, (H, W), extra_specs={"status": ((), float)})
+    with pytest.raises(ResultFileError, match="cannot be stored"):
+        ResultWriter(path, 1, (H, W), attrs={"f": object()})
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_existing_file_is_replaced_only_on_commit(tmp_path):
+    path = write_result(tmp_path / "r.h5", _result(0))
+    with pytest.raises(RuntimeError):
+        with ResultWriter(path, 1, (H, W)):
+            raise RuntimeError("interrupted")
+    _assert_same(read_result(path), _result(0))  # the old file is intact
+
+
+def test_missing_key_is_named(tmp_path):
+    path = write_result(tmp_path / "r.h5", _result())
+    with h5py.File(path, "a") as f:
+        del f["loss_after"]
+    with pytest.raises(ResultFileError, match=r"missing key\(s\) \['loss_after'\]"):
+        read_result(path)
+
+
+def test_inconsistent_number_of_windows_is_named(tmp_path):
+    path = write_result(tmp_path / "r.h5", _result())
+    with h5py.File(path, "a") as f:
+        del f["seconds"]
+        f["seconds"] = np.zeros(K + 1)
+    with pytest.raises(ResultFileError, match=r"seconds has shape \(5,\), expected \(4,\)"):
+        read_result(path)
+    path2 = write_result(tmp_path / "r2.h5", _result())
+    with h5py.File(path2, "a") as f:
+        del f["angular_velocity_rad_per_s"]
+        f["angular_velocity_rad_per_s"] = np.zeros((K - 1, 3))
+    with pytest.raises(ResultFileError, match="extra array angular_velocity_rad_per_s"):
+        read_result(path2)
+
+
+def test_truncated_and_missing_files(tmp_path):
+    path = write_result(tmp_path / "r.h5", _result())
+    data = path.read_bytes()
+    cut = tmp_path / "cut.h5"
+    cut.write_bytes(data[: len(data) // 2])
+    with pytest.raises(ResultFileError, match="cut.h5"):
+        read_result(cut)
+    with pytest.raises(ResultFileError, match="no such file"):
+        read_result(tmp_path / "nope.h5")
+    text = tmp_path / "text.h5"
+    text.write_text("hello")
+    with pytest.raises(ResultFileError, match="cannot open as HDF5"):
+        read_result(text)
+
+
+def test_summarize_hand_computed():
+    r = _result()
+    s = summarize(r)
+    # ok windows 0 and 2: 1 - after/before
+    expected = np.mean([1 - 0.5 / r.loss_before[0], 1 - 0.9 / r.loss_before[2]])
+    assert s["windows"] == 4 and s["ok"] == 2 and s["flagged"] == 2
+    assert s["status_counts"] == {"too_few_events": 1, "error": 1}
+    assert s["mean_loss_reduction"] == pytest.approx(expected, rel=1e-12)
+    assert s["mean_seconds"] == pytest.approx((r.seconds[0] + r.seconds[2]) / 2, rel=1e-12)
+
+
+def test_empty_result_round_trip(tmp_path):
+    empty = SolveResult(
+        np.zeros(0),
+        np.zeros(0),
+        np.zeros((0, 2, H, W), np.float32),
+        np.zeros(0),
+        np.zeros(0),
+        np.zeros(0),
+        np.zeros(0, np.int64),
+        np.zeros(0, np.int64),
+        (),
+        (H, W),
+    )
+    back = read_result(write_result(tmp_path / "e.h5", empty))
+    assert len(back) == 0 and back.sensor_size == (H, W)
+    assert np.isnan(summarize(back)["mean_loss_reduction"])
+    assert os.listdir(tmp_path) == ["e.h5"]

@@ -1,0 +1,283 @@
+"""Calibration: equidistant model, rectification, camchain YAML and map files, rectified events."""
+
+import numpy as np
+import pytest
+
+from cmax.events import from_arrays
+from eval.calibration import (
+    MVSEC_INDOOR_FLYING_LEFT,
+    MVSEC_INDOOR_FLYING_RIGHT,
+    MVSEC_INDOOR_FLYING_STEREO,
+    MVSEC_OUTDOOR_DAY_LEFT,
+    CalibrationError,
+    CameraCalibration,
+    StereoCalibration,
+    distort_equidistant,
+    parse_simple_yaml,
+    raw_to_rectified,
+    read_camchain,
+    read_rectification_maps,
+    rectification_maps,
+    rectified_to_raw,
+    rectify_events,
+    stereo_extrinsics_from_rectification,
+    undistort_equidistant,
+    write_camchain,
+    write_rectification_maps,
+)
+
+K_MVSEC = MVSEC_INDOOR_FLYING_LEFT.distortion_coeffs
+
+
+def simple_cam(k=(0.0, 0.0, 0.0, 0.0), resolution=(6, 4), R=None, P=None, T=None):
+    R = np.eye(3) if R is None else R
+    P = np.array([[100.0, 0, 3.0, 0], [0, 100.0, 2.0, 0], [0, 0, 1, 0]]) if P is None else P
+    return CameraCalibration((100.0, 100.0, 3.0, 2.0), "equidistant", np.array(k), resolution, R, P, T)
+
+
+def test_equidistant_by_hand():
+    xd, yd = distort_equidistant(np.array([1.0, 0.0]), np.array([0.0, 0.0]), [0, 0, 0, 0])
+    np.testing.assert_allclose(xd, [np.pi / 4, 0.0])  # theta = atan(1), r_d = theta
+    xd, _ = distort_equidistant(1.0, 0.0, [0.1, 0.0, 0.0, 0.0])
+    assert xd == pytest.approx(np.pi / 4 * (1 + 0.1 * (np.pi / 4) ** 2))
+    xd, yd = distort_equidistant(0.3, 0.4, [0.0, 0.0, 0.0, 0.02])  # r = 0.5, direction kept
+    th = np.arctan(0.5)
+    assert np.hypot(xd, yd) == pytest.approx(th * (1 + 0.02 * th ** 8)) and xd / yd == pytest.approx(0.75)
+
+
+def test_undistort_inverts_distort():
+    rng = np.random.default_rng(0)
+    xn, yn = rng.uniform(-1.0, 1.0, (2, 500))
+    xd, yd = distort_equidistant(xn, yn, K_MVSEC)
+    xu, yu = undistort_equidistant(xd, yd, K_MVSEC)
+    np.testing.assert_allclose(xu, xn, atol=1e-10)
+    np.testing.assert_allclose(yu, yn, atol=1e-10)
+    assert undistort_equidistant(0.0, 0.0, K_MVSEC) == (0.0, 0.0)
+    # A radius beyond what the model can produce (theta_d(theta) has a maximum) is NaN, not garbage.
+    xu, _ = undistort_equidistant(5.0, 0.0, [-0.5, 0.0, 0.0, 0.0])
+    assert np.isnan(xu)
+    with pytest.raises(CalibrationError, match="4 coefficients"):
+        distort_equidistant(0.1, 0.1, [0.1, 0.2])
+
+
+def test_rectification_by_hand_and_round_trip():
+    cam = simple_cam()
+    # Raw pixel whose distorted radius is pi/4 (theta = pi/4) lands at undistorted radius tan = 1.
+    x, y = raw_to_rectified(cam, 3.0 + 100.0 * np.pi / 4, 2.0)
+    assert x == pytest.approx(103.0) and y == pytest.approx(2.0)
+    rng = np.random.default_rng(1)
+    xs, ys = rng.uniform(0, 345, 200), rng.uniform(0, 259, 200)
+    for cal in (MVSEC_INDOOR_FLYING_LEFT, MVSEC_INDOOR_FLYING_RIGHT):
+        rx, ry = raw_to_rectified(cal, xs, ys)
+        bx, by = rectified_to_raw(cal, rx, ry)
+        np.testing.assert_allclose(bx, xs, atol=1e-8)
+        np.testing.assert_allclose(by, ys, atol=1e-8)
+    mx, my = rectification_maps(MVSEC_INDOOR_FLYING_LEFT)
+    assert mx.shape == (260, 346)
+    rx, ry = raw_to_rectified(MVSEC_INDOOR_FLYING_LEFT, np.array([7.0]), np.array([11.0]))
+    assert mx[11, 7] == rx[0] and my[11, 7] == ry[0]
+    with pytest.raises(CalibrationError, match="no rectification_matrix"):
+        raw_to_rectified(MVSEC_OUTDOOR_DAY_LEFT, 1.0, 1.0)
+
+
+def test_mvsec_constants_and_stereo_geometry():
+    st = MVSEC_INDOOR_FLYING_STEREO
+    assert st.baseline_m == pytest.approx(19.941771812941038 / 199.6530123165822)
+    assert 0.0998 < st.baseline_m < 0.1000
+    assert MVSEC_INDOOR_FLYING_LEFT.rectified_intrinsics == (199.6530123165822, 199.6530123165822,
+                                                             177.43276376280926, 126.81215684365904)
+    assert MVSEC_OUTDOOR_DAY_LEFT.intrinsics[0] == 223.9940010790056
+    T = stereo_extrinsics_from_rectification(st.left, st.right)
+    # A point seen by both cameras: same rectified row, disparity f b / Z_rect.
+    X_left = np.array([0.3, -0.2, 2.5])
+    X_right = T[:3, :3] @ X_left + T[:3, 3]
+    pl = st.left.projection_matrix[:, :3] @ (st.left.rectification_matrix @ X_left)
+    pr = st.right.projection_matrix[:, :3] @ (st.right.rectification_matrix @ X_right)
+    ul, vl = pl[:2] / pl[2]
+    ur, vr = pr[:2] / pr[2]
+    z_rect = (st.left.rectification_matrix @ X_left)[2]
+    assert vl == pytest.approx(vr, abs=1e-9)
+    assert ul - ur == pytest.approx(199.6530123165822 * st.baseline_m / z_rect, rel=1e-9)
+    simple = stereo_extrinsics_from_rectification(
+        simple_cam(), simple_cam(P=np.array([[100.0, 0, 3, -10.0], [0, 100.0, 2, 0], [0, 0, 1, 0]])))
+    np.testing.assert_allclose(simple, [[1, 0, 0, -0.1], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
+
+
+KALIBR_SAMPLE = """\
+cam0:
+  T_cam_imu:
+  - [0.9999, -0.0101, 0.0061, 0.0016]
+  - [0.0101, 0.9999, -0.0054, -0.0035]
+  - [-0.0062, 0.0054, 0.9999, -0.0211]
+  - [0.0, 0.0, 0.0, 1.0]
+  cam_overlaps: [1]
+  camera_model: pinhole
+  distortion_coeffs: [-0.048031442223833355, 0.011330957517194437, -0.055378166304281135,
+    0.021500973881459395]
+  distortion_model: equidistant
+  intrinsics: [226.38018519795807, 226.15002947047415, 173.6470807871759, 133.73271487507847]
+  resolution: [346, 260]
+  rostopic: /davis/left/image_raw   # a comment
+  timeshift_cam_imu: 0.002
+  rectification_matrix:
+  - [1.0, 0.0, 0.0]
+  - [0.0, 1.0, 0.0]
+  - [0.0, 0.0, 1.0]
+  projection_matrix:
+  - [199.6530123165822, 0.0, 177.43276376280926, 0.0]
+  - [0.0, 199.6530123165822, 126.81215684365904, 0.0]
+  - [0.0, 0.0, 1.0, 0.0]
+# right camera
+cam1:
+  T_cn_cnm1:
+    - [1.0, 0.0, 0.0, -0.1]
+    - [0.0, 1.0, 0.0, 0.0]
+    - [0.0, 0.0, 1.0, 0.0]
+    - [0.0, 0.0, 0.0, 1.0]
+  distortion_coeffs: [-0.048, 0.0101,
+                      -0.0429, 0.0052]
+  distortion_model: equidistant
+  intrinsics: [226.0181418548734, 225.7869434267677, 174.5433576736815, 124.21627572590607]
+  resolution: [346, 260]
+  rectification_matrix: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
+  projection_matrix:
+  - [199.6530123165822, 0.0, 177.43276376280926, -19.941771812941038]
+  - [0.0, 199.6530123165822, 126.81215684365904, 0.0]
+  - [0.0, 0.0, 1.0, 0.0]
+"""
+
+
+def test_read_kalibr_style_camchain(tmp_path):
+    path = tmp_path / "camchain-imucam-indoor_flying.yaml"
+    path.write_text(KALIBR_SAMPLE)
+    st = read_camchain(path)
+    assert st.left.intrinsics == MVSEC_INDOOR_FLYING_LEFT.intrinsics
+    np.testing.assert_array_equal(st.left.distortion_coeffs, K_MVSEC)
+    assert st.left.resolution == (346, 260) and st.left.sensor_size == (260, 346)
+    assert st.left.T_cn_cnm1 is None
+    assert st.left.extras["rostopic"] == "/davis/left/image_raw"
+    assert st.left.extras["timeshift_cam_imu"] == 0.002 and st.left.extras["cam_overlaps"] == [1]
+    assert np.asarray(st.left.extras["T_cam_imu"]).shape == (4, 4)
+    np.testing.assert_array_equal(st.right.T_cn_cnm1[:3, 3], [-0.1, 0.0, 0.0])
+    np.testing.assert_array_equal(st.right.distortion_coeffs, [-0.048, 0.0101, -0.0429, 0.0052])
+    np.testing.assert_array_equal(st.right.rectification_matrix, np.eye(3))
+    assert st.baseline_m == pytest.approx(0.0998813, rel=1e-5)
+    # Writing it back keeps every value, extras included.
+    back = read_camchain(write_camchain(tmp_path / "again.yaml", st))
+    for a, b in ((st.left, back.left), (st.right, back.right)):
+        assert b.extras == {"camera_model": "pinhole", **a.extras} and a.intrinsics == b.intrinsics
+        np.testing.assert_array_equal(a.distortion_coeffs, b.distortion_coeffs)
+        np.testing.assert_array_equal(a.projection_matrix, b.projection_matrix)
+    assert back.right.extras == {"camera_model": "pinhole"}  # Kalibr's camera model is always written
+    assert (tmp_path / "again.yaml").read_text().count("rostopic: /davis/left/image_raw") == 1
+
+
+def test_camchain_round_trip_exact(tmp_path):
+    right = CameraCalibration(MVSEC_INDOOR_FLYING_RIGHT.intrinsics, "equidistant",
+                              MVSEC_INDOOR_FLYING_RIGHT.distortion_coeffs, (346, 260),
+                              MVSEC_INDOOR_FLYING_RIGHT.rectification_matrix,
+                              MVSEC_INDOOR_FLYING_RIGHT.projection_matrix,
+                              stereo_extrinsics_from_rectification(MVSEC_INDOOR_FLYING_LEFT,
+                                                                   MVSEC_INDOOR_FLYING_RIGHT))
+    st = StereoCalibration(MVSEC_INDOOR_FLYING_LEFT, right)
+    path = write_camchain(tmp_path / "cc.yaml", st)
+    back = read_camchain(path)
+    for a, b in ((st.left, back.left), (st.right, back.right)):
+        assert a.intrinsics == b.intrinsics and a.resolution == b.resolution
+        np.testing.assert_array_equal(a.distortion_coeffs, b.distortion_coeffs)
+        np.testing.assert_array_equal(a.rectification_matrix, b.rectification_matrix)
+        np.testing.assert_array_equal(a.projection_matrix, b.projection_matrix)
+    assert back.left.T_cn_cnm1 is None
+    np.testing.assert_array_equal(back.right.T_cn_cnm1, right.T_cn_cnm1)
+    assert [p.name for p in tmp_path.iterdir()] == ["cc.yaml"]
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda s: s.replace("  intrinsics: [226.38018519795807, 226.15002947047415, 173.6470807871759, "
+                         "133.73271487507847]\n", ""), "missing key cam0/intrinsics"),
+    (lambda s: s.split("cam1:")[0], "missing key cam1"),
+    (lambda s: s.replace("resolution: [346, 260]\n  rectification_matrix: [[",
+                         "resolution: [346, 200]\n  rectification_matrix: [["), "mismatched resolution"),
+    (lambda s: s.replace("distortion_model: equidistant", "distortion_model: radtan", 1), "radtan"),
+    (lambda s: s.replace("  camera_model: pinhole", "     camera_model: pinhole"), "indentation"),
+    (lambda s: s.replace("- [0.0, 0.0, 1.0, 0.0]\n# right", "- [0.0, 0.0, 1.0]\n# right"),
+     "projection_matrix"),
+])
+def test_camchain_errors(tmp_path, edit, message):
+    path = tmp_path / "bad.yaml"
+    path.write_text(edit(KALIBR_SAMPLE))
+    with pytest.raises(CalibrationError, match=message):
+        read_camchain(path)
+
+
+def test_yaml_subset_parser():
+    data = parse_simple_yaml("a: 1\nb:\n  c: [1, [2, 3]]\n  d: 'x: y'\n  e: -1.5e-3\n  f: true\n  g:\n"
+                             "  h:\n  - 1\n  - two\n")
+    assert data == {"a": 1, "b": {"c": [1, [2, 3]], "d": "x: y", "e": -1.5e-3, "f": True, "g": None,
+                                  "h": [1, "two"]}}
+    with pytest.raises(CalibrationError, match="duplicate key"):
+        parse_simple_yaml("a: 1\na: 2\n")
+    with pytest.raises(CalibrationError, match="unterminated"):
+        parse_simple_yaml("a: [1, 2\n")
+    with pytest.raises(CalibrationError, match="not supported"):
+        parse_simple_yaml("a:\n- b: 1\n")
+
+
+def test_maps_round_trip_and_errors(tmp_path):
+    rng = np.random.default_rng(2)
+    lx, ly, rx, ry = rng.normal(size=(4, 3, 5)) * 100
+    write_rectification_maps(tmp_path, "indoor_flying", lx, ly, rx, ry)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "indoor_flying_left_x_map.txt", "indoor_flying_left_y_map.txt",
+        "indoor_flying_right_x_map.txt", "indoor_flying_right_y_map.txt"]
+    maps = read_rectification_maps(tmp_path, "indoor_flying")
+    for a, b in ((lx, maps.left_x), (ly, maps.left_y), (rx, maps.right_x), (ry, maps.right_y)):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(CalibrationError, match=r"shape \(3, 5\), expected \(260, 346\)"):
+        read_rectification_maps(tmp_path, "indoor_flying", sensor_size=(260, 346))
+    (tmp_path / "indoor_flying_right_y_map.txt").unlink()
+    with pytest.raises(CalibrationError, match="right_y_map.txt: rectification map not found"):
+        read_rectification_maps(tmp_path, "indoor_flying")
+    (tmp_path / "indoor_flying_right_x_map.txt").unlink()
+    assert read_rectification_maps(tmp_path, "indoor_flying").right_x is None
+    with pytest.raises(CalibrationError, match="outdoor_day_left_x_map.txt: rectification map not found"):
+        read_rectification_maps(tmp_path, "outdoor_day")
+    (tmp_path / "s_left_x_map.txt").write_text("1 2\n3 4 5\n")
+    (tmp_path / "s_left_y_map.txt").write_text("1 2\n3 4\n")
+    with pytest.raises(CalibrationError, match="not a numeric text map"):
+        read_rectification_maps(tmp_path, "s")
+    with pytest.raises(CalibrationError, match="one shape"):
+        write_rectification_maps(tmp_path, "t", lx, ly[:, :4])
+
+
+def test_rectify_events():
+    h, w = 3, 4
+    ys, xs = np.mgrid[0:h, 0:w].astype(float)
+    map_x = xs + 0.25
+    map_y = ys - 0.5
+    map_x[0, 3] = 3.75  # lands past w - 0.5 = 3.5: dropped
+    map_y[2, 0] = np.nan
+    ev = from_arrays([0, 1, 3, 0, 2], [0, 1, 0, 2, 2], [0.1, 0.2, 0.3, 0.4, 0.5], [1, -1, 1, 1, -1], (h, w))
+    out = rectify_events(ev, map_x, map_y)
+    np.testing.assert_array_equal(out.x, np.float32([0.25, 1.25, 2.25]))
+    np.testing.assert_array_equal(out.y, np.float32([-0.5, 0.5, 1.5]))
+    np.testing.assert_array_equal(out.t, [0.1, 0.2, 0.5])
+    np.testing.assert_array_equal(out.p, [1, -1, -1])
+    assert out.sensor_size == (h, w)
+    kept = rectify_events(ev, map_x, map_y, drop_outside=False)
+    assert len(kept) == 4 and kept.sensor_size is None
+    with pytest.raises(CalibrationError, match="integer pixel"):
+        rectify_events(out, map_x, map_y)
+    with pytest.raises(CalibrationError, match="sensor_size"):
+        rectify_events(from_arrays([0], [0], [0.0], [1], (5, 5)), map_x, map_y)
+    with pytest.raises(CalibrationError, match="both be"):
+        rectify_events(ev, map_x, map_y[:2])
+
+
+def test_camera_validation():
+    with pytest.raises(CalibrationError, match="intrinsics"):
+        CameraCalibration((0.0, 1.0, 1.0, 1.0), "equidistant", np.zeros(4), (4, 3), None, None)
+    with pytest.raises(CalibrationError, match="projection_matrix: expected shape"):
+        simple_cam(P=np.eye(3))
+    with pytest.raises(CalibrationError, match="NaN"):
+        simple_cam(R=np.full((3, 3), np.nan))

@@ -1,0 +1,198 @@
+"""GT flow propagation (EV-FlowNet's scheme): hand-computed cases and a naive per-pixel reference."""
+
+import numpy as np
+import pytest
+
+from eval.flow_gt import FlowGTError, propagate_flow_gt, sample_nearest
+from eval.mvsec_gt import MvsecGT, write_mvsec_gt
+
+H, W = 10, 20
+
+
+def const_flows(n, dx, dy):
+    f = np.zeros((n, 2, H, W))
+    f[:, 0] = dx
+    f[:, 1] = dy
+    return f
+
+
+def getter(flows):
+    return lambda i: flows[i]
+
+
+def naive_propagate(ts, flows, t0, t1):
+    """Per-pixel loops written from MVSEC.md section 4 (Python's round() is half-to-even too)."""
+    k = int(np.searchsorted(ts, t0, side="right")) - 1
+    gt_dt = ts[k + 1] - ts[k]
+    if gt_dt > t1 - t0:
+        return flows[k] * (t1 - t0) / gt_dt
+    steps = [(k, (ts[k + 1] - t0) / gt_dt)]
+    j = k + 1
+    while ts[j + 1] < t1:
+        steps.append((j, 1.0))
+        j += 1
+    steps.append((j, (t1 - ts[j]) / (ts[j + 1] - ts[j])))
+    out = np.zeros((2, H, W))
+    for y0 in range(H):
+        for x0 in range(W):
+            x, y = np.float32(x0), np.float32(y0)
+            okx = oky = True
+            for idx, scale in steps:
+                xi, yi = round(float(x)), round(float(y))
+                if 0 <= xi < W and 0 <= yi < H:
+                    fx, fy = flows[idx][0, yi, xi], flows[idx][1, yi, xi]
+                else:
+                    fx = fy = 0.0
+                okx &= fx != 0
+                oky &= fy != 0
+                x = np.float32(x + fx * scale)
+                y = np.float32(y + fy * scale)
+            out[0, y0, x0] = (x - x0) if okx else 0.0
+            out[1, y0, x0] = (y - y0) if oky else 0.0
+    return out
+
+
+def test_scaling_inside_one_interval():
+    ts = np.arange(6) * 0.1
+    flows = const_flows(6, 3.0, -2.0)
+    flows[1] = 7.0  # not used
+    flow, valid = propagate_flow_gt(ts, getter(flows), 0.02, 0.07)
+    np.testing.assert_allclose(flow[0], 1.5)
+    np.testing.assert_allclose(flow[1], -1.0)
+    assert valid.all()
+
+
+def test_window_straddling_two_intervals_but_shorter_uses_interval_k():
+    # EV-FlowNet quirk: gt_dt > dt means scale flow k, even when the window runs into interval k+1.
+    ts = np.arange(6) * 0.1
+    flows = const_flows(6, 2.0, 2.0)
+    flows[1] = 100.0
+    flow, _ = propagate_flow_gt(ts, getter(flows), 0.08, 0.13)
+    np.testing.assert_allclose(flow, 1.0)
+
+
+def test_single_interval_valid_mask_marks_zero_gt():
+    ts = np.arange(3) * 0.1
+    flows = const_flows(3, 1.0, 0.0)
+    flows[0, :, 4, 5] = 0.0
+    flow, valid = propagate_flow_gt(ts, getter(flows), 0.0, 0.05)
+    assert not valid[4, 5] and valid.sum() == H * W - 1
+    assert flow[0, 4, 5] == 0.0 and flow[0, 0, 0] == 0.5
+
+
+def test_constant_flow_chained_with_partial_ends_and_leaving_the_image():
+    # flow (3, 2) px per 0.1 s interval; window 0.05..0.35 = half + 2 whole + half intervals.
+    ts = np.arange(8) * 0.1
+    flows = const_flows(8, 3.0, 2.0)
+    flow, valid = propagate_flow_gt(ts, getter(flows), 0.05, 0.35)
+    # Sampling happens at x0 + {0, 1.5, 4.5, 7.5}, y0 + {0, 1, 3, 5}; rint is half-to-even
+    # (cv2.remap INTER_NEAREST): x0 = 11 -> 18.5 -> 18 (inside), x0 = 12 -> 19.5 -> 20 (outside).
+    exp_valid = np.zeros((H, W), bool)
+    exp_valid[: H - 5, :12] = True
+    np.testing.assert_array_equal(valid, exp_valid)
+    np.testing.assert_allclose(flow[0][exp_valid], 9.0, atol=1e-5)
+    np.testing.assert_allclose(flow[1][exp_valid], 6.0, atol=1e-5)
+    np.testing.assert_array_equal(flow[:, ~exp_valid], 0.0)
+
+
+def test_piecewise_field_chained_exactly():
+    ts = np.arange(5) * 0.1
+    flows = np.zeros((5, 2, H, W))
+    flows[0] = np.array([2.0, 1.0])[:, None, None]
+    flows[1, 0, :, :10], flows[1, 1, :, :10] = 1.0, 1.0
+    flows[1, 0, :, 10:], flows[1, 1, :, 10:] = 4.0, -2.0
+    flows[2] = np.array([-1.0, 2.0])[:, None, None]
+    # [0, 0.2]: whole interval 0, whole interval 1 (as the "partial" last step, scale 1).
+    flow, valid = propagate_flow_gt(ts, getter(flows), 0.0, 0.2)
+    x0 = np.arange(W)[None, :].repeat(H, 0)
+    exp_dx = np.where(x0 + 2 < 10, 3.0, 6.0)
+    exp_dy = np.where(x0 + 2 < 10, 2.0, -1.0)
+    inside = (x0 + 2 <= W - 1) & (np.arange(H)[:, None] + 1 <= H - 1)
+    np.testing.assert_array_equal(valid, inside)
+    np.testing.assert_allclose(flow[0][inside], exp_dx[inside])
+    np.testing.assert_allclose(flow[1][inside], exp_dy[inside])
+    # [0.1, 0.25]: whole interval 1, half of interval 2.
+    flow, valid = propagate_flow_gt(ts, getter(flows), 0.1, 0.25)
+    y0 = np.arange(H)[:, None].repeat(W, 1)
+    x1 = x0 + np.where(x0 < 10, 1.0, 4.0)
+    y1 = y0 + np.where(x0 < 10, 1.0, -2.0)
+    ok = (x1 <= W - 1) & (y1 >= 0) & (y1 <= H - 1)
+    np.testing.assert_array_equal(valid, ok)
+    np.testing.assert_allclose(flow[0][ok], (x1 - x0 - 0.5)[ok])
+    np.testing.assert_allclose(flow[1][ok], (y1 - y0 + 1.0)[ok])
+
+
+def test_zero_gt_on_the_path_masks_the_pixel():
+    ts = np.arange(4) * 0.1
+    flows = const_flows(4, 1.0, 1.0)
+    flows[1, :, 3, 3] = 0.0  # pixel (2, 2) lands on (3, 3) after interval 0
+    flow, valid = propagate_flow_gt(ts, getter(flows), 0.0, 0.2)
+    assert not valid[2, 2] and valid[2, 3]
+    assert flow[0, 2, 2] == 0.0 and flow[1, 2, 2] == 0.0
+    assert flow[0, 2, 3] == 2.0
+
+
+def test_per_component_mask_quirk():
+    # Sampled x-flow 0 but y-flow non-zero: EV-FlowNet zeroes the x displacement of that pixel only.
+    ts = np.arange(4) * 0.1
+    flows = const_flows(4, 1.0, 1.0)
+    flows[1, 0, 3, 3] = 0.0
+    flow, valid = propagate_flow_gt(ts, getter(flows), 0.0, 0.2)
+    assert valid[2, 2]
+    assert flow[0, 2, 2] == 0.0 and flow[1, 2, 2] == 2.0
+
+
+def test_matches_naive_reference_on_random_fields():
+    rng = np.random.default_rng(3)
+    ts = np.cumsum(rng.uniform(0.04, 0.06, 8))
+    flows = rng.normal(0.0, 1.5, (8, 2, H, W))
+    flows[rng.random((8, 2, H, W)) < 0.05] = 0.0
+    for t0, t1 in [(ts[0] + 0.01, ts[4] - 0.003), (ts[1], ts[3]), (ts[2] + 0.02, ts[2] + 0.03),
+                   (ts[0], ts[6] + 0.01)]:
+        flow, _ = propagate_flow_gt(ts, getter(flows), t0, t1)
+        np.testing.assert_allclose(flow, naive_propagate(ts, flows, t0, t1), atol=1e-6)
+
+
+def test_sample_nearest_border_and_rounding():
+    field = np.arange(12.0).reshape(3, 4)
+    x = np.array([0.0, 0.5, 1.5, 3.4, 3.5, -0.5, -0.6])
+    y = np.zeros_like(x)
+    np.testing.assert_array_equal(sample_nearest(field, x, y), [0, 0, 2, 3, 0, 0, 0])
+
+
+def test_errors_outside_gt_range():
+    ts = np.array([0.0, 0.1, 0.2, 0.3])
+    flows = const_flows(4, 1.0, 1.0)
+    g = getter(flows)
+    with pytest.raises(FlowGTError, match="outside the GT time range"):
+        propagate_flow_gt(ts, g, -0.01, 0.05)
+    with pytest.raises(FlowGTError, match="outside the GT time range"):
+        propagate_flow_gt(ts, g, 0.3, 0.35)
+    with pytest.raises(FlowGTError, match="after the last GT timestamp"):
+        propagate_flow_gt(ts, g, 0.05, 0.31)
+    with pytest.raises(FlowGTError, match="t1 > t0"):
+        propagate_flow_gt(ts, g, 0.05, 0.05)
+    with pytest.raises(FlowGTError, match="past the last one"):
+        propagate_flow_gt(ts, g, 0.2, 0.3)  # whole last interval, then a zero-length step past the end
+    with pytest.raises(FlowGTError, match="strictly increasing"):
+        propagate_flow_gt(np.array([0.0, 0.1, 0.1]), g, 0.0, 0.05)
+
+
+def test_bad_flow_shape_and_resolution_change():
+    ts = np.arange(4) * 0.1
+    with pytest.raises(FlowGTError, match=r"\(2, H, W\)"):
+        propagate_flow_gt(ts, lambda i: np.zeros((H, W)), 0.0, 0.05)
+    frames = [np.ones((2, H, W)), np.ones((2, H, W + 1)), np.ones((2, H, W))]
+    with pytest.raises(FlowGTError, match="resolution"):
+        propagate_flow_gt(ts, lambda i: frames[i], 0.0, 0.15)
+
+
+def test_with_gt_file_reader(tmp_path):
+    ts = 100.0 + np.arange(5) * 0.05
+    flows = const_flows(5, 1.0, 0.5)
+    path = write_mvsec_gt(tmp_path / "s_gt.hdf5", depth_image_rect=np.ones((2, H, W)),
+                          depth_image_rect_ts=ts[:2], pose=np.tile(np.eye(4), (2, 1, 1)), pose_ts=ts[:2],
+                          flow_dist=flows, flow_dist_ts=ts)
+    with MvsecGT(path) as gt:
+        flow, valid = propagate_flow_gt(gt.flow_dist_ts, gt.flow_dist, 100.0, 100.1)
+    np.testing.assert_allclose(flow[:, valid], np.array([[2.0], [1.0]]) * np.ones((1, valid.sum())))

@@ -1,0 +1,327 @@
+"""Flow/depth/egomotion metrics and the named protocols, against hand-computed cases."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+from scipy.linalg import expm, logm
+
+from eval.metrics import (
+    MetricsError,
+    aggregate_depth_errors,
+    aggregate_flow_errors,
+    arpe_deg,
+    arre_rad,
+    depth_errors,
+    endpoint_error,
+    event_count_image,
+    event_mask_image,
+    flow_error,
+    flow_eval_mask,
+    pose_at,
+    relative_pose,
+    rotation_angle_rad,
+)
+from eval.protocols import (
+    EVALUATED_SECTIONS,
+    PROTOCOLS,
+    FlowProtocol,
+    ProtocolError,
+    get_protocol,
+    is_outdoor,
+    section_time_range,
+)
+
+H, W = 260, 346
+EVF = PROTOCOLS["evflownet"]
+STD = PROTOCOLS["standard"]
+
+
+def case(points):
+    """points: list of (row, col, gt (u, v), error (du, dv), events). Returns pred, gt, counts."""
+    gt = np.zeros((2, H, W))
+    pred = np.zeros((2, H, W))
+    counts = np.zeros((H, W))
+    for r, c, g, e, n in points:
+        gt[:, r, c] = g
+        pred[:, r, c] = np.add(g, e)
+        counts[r, c] = n
+    return pred, gt, counts
+
+
+# ------------------------------------------------------------------------------- protocols
+
+def test_region_masks_by_hand():
+    m = EVF.region_mask((H, W), outdoor=False)
+    assert m.sum() == 256 * 256
+    assert m[2, 45] and m[257, 300] and not m[1, 45] and not m[2, 44] and not m[258, 100] and not m[100, 301]
+    m = EVF.region_mask((H, W), outdoor=True)  # crop rows >= 190 dropped -> frame rows 2..191
+    assert m.sum() == 190 * 256 and m[191, 100] and not m[192, 100]
+    assert STD.region_mask((H, W), outdoor=False).all()
+    m = STD.region_mask((H, W), outdoor=True)
+    assert m.sum() == 193 * W and m[192, 0] and not m[193, 0]
+
+
+def test_protocol_options_and_errors():
+    p = get_protocol("standard", valid_gt="both_nonzero", event_mask="uint8")
+    assert p.name == "standard" and p.valid_gt == "both_nonzero" and PROTOCOLS["standard"].valid_gt == "norm"
+    assert FlowProtocol.from_dict(EVF.to_dict()) == EVF
+    with pytest.raises(ProtocolError, match="unknown flow protocol"):
+        get_protocol("zhu")
+    with pytest.raises(ProtocolError, match="outlier="):
+        get_protocol("standard", outlier="ee_lt_3")
+    with pytest.raises(ProtocolError, match="bad protocol override"):
+        get_protocol("standard", colour="red")
+    with pytest.raises(ProtocolError, match="does not fit"):
+        EVF.region_mask((200, 300), outdoor=False)
+    with pytest.raises(ProtocolError, match="needs a crop"):
+        FlowProtocol("x", hood_row=5, hood_frame="crop")
+    with pytest.raises(ProtocolError, match="unknown protocol settings"):
+        FlowProtocol.from_dict({"name": "x", "foo": 1})
+
+
+def test_sections():
+    assert is_outdoor("outdoor_day1") and not is_outdoor("indoor_flying1")
+    assert section_time_range("outdoor_day1", first_event_t_s=100.0) == (322.4, 340.4)
+    gt_ts = 50.0 + np.arange(2000) * 0.05
+    t0, t1 = section_time_range("indoor_flying1", gt_ts=gt_ts)
+    assert t0 == gt_ts[60] and t1 == gt_ts[1340]
+    assert section_time_range("indoor_flying3", gt_ts=gt_ts[:1500])[1] == gt_ts[1499]  # clipped
+    assert section_time_range("outdoor_day2", gt_ts=gt_ts) == (gt_ts[30], gt_ts[-1])
+    sec = EVALUATED_SECTIONS["indoor_flying2"]
+    assert (sec.start, sec.stop) == (140, 1500)
+    with pytest.raises(ProtocolError, match="first_event_t_s"):
+        section_time_range("outdoor_day1")
+    with pytest.raises(ProtocolError, match="gt_ts"):
+        section_time_range("indoor_flying2")
+    with pytest.raises(ProtocolError, match="no evaluated section"):
+        section_time_range("outdoor_night1")
+    with pytest.raises(ProtocolError, match="outside"):
+        section_time_range("indoor_flying2", gt_ts=gt_ts[:100])
+
+
+# ------------------------------------------------------------------------------------ flow
+
+# (row, col, gt, error, events): EE = 0, 3 (exactly), 5, 1 inside the crop;
+# one pixel left of the crop (col 10, EE 4); one at frame row 192 (crop row 190, EE 2); one at row 193.
+POINTS = [
+    (50, 100, (1.0, 2.0), (0.0, 0.0), 1),
+    (60, 100, (2.0, 1.0), (0.0, 3.0), 1),
+    (70, 100, (-1.0, 1.0), (3.0, 4.0), 2),
+    (80, 100, (0.5, -0.5), (1.0, 0.0), 1),
+    (90, 10, (1.0, 1.0), (4.0, 0.0), 1),
+    (192, 100, (1.0, 1.0), (0.0, 2.0), 1),
+    (193, 100, (1.0, 1.0), (0.0, 10.0), 1),
+]
+
+
+def test_standard_indoor_by_hand():
+    pred, gt, counts = case(POINTS)
+    r = flow_error(pred, gt, counts, STD, outdoor=False)
+    ee = [0, 3, 5, 1, 4, 2, 10]
+    assert r["n_pixels"] == 7
+    assert r["aee"] == pytest.approx(np.mean(ee))
+    assert r["outlier_pct"] == pytest.approx(100 * 3 / 7)  # EE > 3: 5, 4, 10 (3 itself is not)
+
+
+def test_standard_outdoor_drops_rows_from_193():
+    pred, gt, counts = case(POINTS)
+    r = flow_error(pred, gt, counts, STD, outdoor=True)
+    assert r["n_pixels"] == 6 and r["aee"] == pytest.approx(np.mean([0, 3, 5, 1, 4, 2]))
+
+
+def test_evflownet_crop_hood_and_outlier_rule():
+    pred, gt, counts = case(POINTS)
+    r = flow_error(pred, gt, counts, EVF, outdoor=False)  # col 10 out of the crop
+    assert r["n_pixels"] == 6
+    assert r["aee"] == pytest.approx(np.mean([0, 3, 5, 1, 2, 10]))
+    # share(EE < 3) = 3 / (6 + 1e-5): EE == 3 counts as an outlier here.
+    assert r["outlier_pct"] == pytest.approx(100 * (1 - 3 / (6 + 1e-5)), rel=1e-12)
+    r = flow_error(pred, gt, counts, EVF, outdoor=True)  # crop rows >= 190 (frame >= 192) dropped
+    assert r["n_pixels"] == 4
+    assert r["aee"] == pytest.approx(np.mean([0, 3, 5, 1]))
+    assert r["outlier_pct"] == pytest.approx(100 * (1 - 2 / (4 + 1e-5)), rel=1e-12)
+
+
+def test_valid_gt_variants_and_inf():
+    pts = [(50, 100, (1.0, 0.0), (1.0, 0.0), 1), (51, 100, (1.0, 2.0), (2.0, 0.0), 1),
+           (52, 100, (0.0, 0.0), (5.0, 0.0), 1)]
+    pred, gt, counts = case(pts)
+    gt[:, 53, 100] = (np.inf, 1.0)
+    counts[53, 100] = 1
+    r = flow_error(pred, gt, counts, STD, outdoor=False)
+    assert r["n_pixels"] == 2 and r["aee"] == pytest.approx(1.5)  # zero and inf GT excluded
+    r = flow_error(pred, gt, counts, get_protocol("standard", valid_gt="both_nonzero"), outdoor=False)
+    assert r["n_pixels"] == 1 and r["aee"] == pytest.approx(2.0)
+
+
+def test_event_mask_variants_including_uint8_quirk():
+    pts = [(50, 100, (1.0, 1.0), (1.0, 0.0), 1000), (51, 100, (1.0, 1.0), (2.0, 0.0), 3),
+           (52, 100, (1.0, 1.0), (4.0, 0.0), 4), (53, 100, (1.0, 1.0), (8.0, 0.0), 0)]
+    pred, gt, counts = case(pts)
+    r = flow_error(pred, gt, counts, STD, outdoor=False)
+    assert r["n_pixels"] == 3 and r["aee"] == pytest.approx(7 / 3)
+    # uint8(3 * 255 / 1000) = 0 is dropped, uint8(4 * 255 / 1000) = 1 kept.
+    r = flow_error(pred, gt, counts, get_protocol("standard", event_mask="uint8"), outdoor=False)
+    assert r["n_pixels"] == 2 and r["aee"] == pytest.approx(2.5)
+    r = flow_error(pred, gt, counts, get_protocol("standard", event_mask="none"), outdoor=False)
+    assert r["n_pixels"] == 4 and r["aee"] == pytest.approx(15 / 4)
+    assert not event_mask_image(np.zeros((2, 2)), "uint8").any()
+    with pytest.raises(MetricsError, match="non-negative"):
+        event_mask_image(-np.ones((2, 2)), "any")
+
+
+def test_relative_outlier_rule():
+    pts = [(50, 100, (100.0, 0.0), (4.0, 0.0), 1),  # EE 4 <= 5% of 100: not an outlier
+           (51, 100, (10.0, 0.0), (4.0, 0.0), 1),   # EE 4 > 3 and > 0.5: outlier
+           (52, 100, (1.0, 0.0), (2.0, 0.0), 1)]    # EE 2: not
+    pred, gt, counts = case(pts)
+    r = flow_error(pred, gt, counts, get_protocol("standard", outlier="ee_gt_3_and_rel"), outdoor=False)
+    assert r["outlier_pct"] == pytest.approx(100 / 3)
+    assert flow_error(pred, gt, counts, STD, outdoor=False)["outlier_pct"] == pytest.approx(200 / 3)
+
+
+def test_gt_valid_mask_option():
+    pred, gt, counts = case(POINTS[:4])
+    gv = np.ones((H, W), bool)
+    gv[50, 100] = False
+    p = get_protocol("standard", use_gt_valid_mask=True)
+    assert flow_error(pred, gt, counts, p, False, gt_valid=gv)["n_pixels"] == 3
+    assert flow_error(pred, gt, counts, STD, False, gt_valid=gv)["n_pixels"] == 4
+    assert flow_eval_mask(gt, counts, p, False, gv).sum() == 3
+
+
+def test_empty_window_and_bad_input():
+    pred, gt, counts = case([])
+    r = flow_error(pred, gt, counts, STD, outdoor=False)
+    assert r["n_pixels"] == 0 and np.isnan(r["aee"]) and np.isnan(r["outlier_pct"])
+    pred, gt, counts = case(POINTS[:2])
+    pred[0, 50, 100] = np.nan
+    with pytest.raises(MetricsError, match="NaN/inf at 1 evaluated"):
+        flow_error(pred, gt, counts, STD, outdoor=False)
+    pred[0, 50, 100] = 0
+    pred[0, 0, 0] = np.nan  # not evaluated: fine
+    flow_error(pred, gt, counts, STD, outdoor=False)
+    with pytest.raises(MetricsError, match="different shapes"):
+        flow_error(pred[:, :-1], gt, counts, STD, outdoor=False)
+    with pytest.raises(MetricsError, match="event count image"):
+        flow_error(pred, gt, counts[:-1], STD, outdoor=False)
+    with pytest.raises(MetricsError, match=r"\(2, H, W\)"):
+        endpoint_error(pred[0], gt[0])
+
+
+def test_aggregation_is_mean_of_window_means():
+    rows = [{"aee": 1.0, "outlier_pct": 0.0, "n_pixels": 1}, {"aee": 3.0, "outlier_pct": 50.0, "n_pixels": 3},
+            {"aee": float("nan"), "outlier_pct": float("nan"), "n_pixels": 0}]
+    a = aggregate_flow_errors(rows)
+    assert a["aee"] == 2.0 and a["outlier_pct"] == 25.0  # not the pooled 2.5
+    assert a["n_windows"] == 2 and a["n_empty"] == 1 and a["n_pixels"] == 4
+    assert np.isnan(aggregate_flow_errors([])["aee"])
+
+
+def test_event_count_image():
+    c = event_count_image(np.array([0.0, 0.4, 2.6, 5.0, -1.0]), np.array([0.0, 0.0, 1.2, 0.0, 0.0]), (2, 4))
+    expected = np.zeros((2, 4), int)
+    expected[0, 0] = 2
+    expected[1, 3] = 1
+    np.testing.assert_array_equal(c, expected)
+
+
+# ----------------------------------------------------------------------------------- depth
+
+def test_depth_thresholds_nan_inf_by_hand():
+    gt = np.array([[5.0, 15.0, 25.0, 35.0], [np.nan, np.inf, 0.0, -1.0], [9.99, 10.0, 8.0, 3.0]])
+    pred = np.array([[6.0, 13.0, 20.0, 0.0], [1.0, 1.0, 1.0, 1.0], [9.99, 11.0, 8.0, np.nan]])
+    ev = np.ones(gt.shape, bool)
+    ev[2, 2] = False   # no events: dropped
+    ev[2, 3] = False   # NaN prediction without events is not evaluated
+    r = depth_errors(pred, gt, ev)
+    assert r[10.0] == {"error_m": pytest.approx((1 + 0) / 2), "n_pixels": 2}      # 5, 9.99 (10 is not < 10)
+    assert r[20.0] == {"error_m": pytest.approx((1 + 2 + 0 + 1) / 4), "n_pixels": 4}
+    assert r[30.0] == {"error_m": pytest.approx((1 + 2 + 5 + 0 + 1) / 5), "n_pixels": 5}
+    counts = ev.astype(int) * 3
+    assert depth_errors(pred, gt, counts)[10.0]["n_pixels"] == 2
+    ev[2, 3] = True
+    with pytest.raises(MetricsError, match="depth prediction holds NaN"):
+        depth_errors(pred, gt, ev)
+    with pytest.raises(MetricsError, match="same"):
+        depth_errors(pred[:2], gt, ev)
+    with pytest.raises(MetricsError, match="positive"):
+        depth_errors(pred, gt, ~ev, thresholds=(0,))
+
+
+def test_depth_aggregation():
+    frames = [{10.0: {"error_m": 1.0, "n_pixels": 5}}, {10.0: {"error_m": 3.0, "n_pixels": 1}},
+              {10.0: {"error_m": float("nan"), "n_pixels": 0}}]
+    a = aggregate_depth_errors(frames)
+    assert a[10.0] == {"error_m": 2.0, "n_frames": 2, "n_empty": 1}
+
+
+# ------------------------------------------------------------------------------- egomotion
+
+def rot(axis, angle):
+    k = np.asarray(axis, float) / np.linalg.norm(axis)
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return expm(angle * kx)
+
+
+def pose(R, t):
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = t
+    return T
+
+
+def test_arre_known_angle_both_norms():
+    R_gt = rot([1, 2, 3], 0.3)
+    R_pred = np.eye(3)
+    assert arre_rad(R_pred, R_gt) == pytest.approx(0.3, abs=1e-12)
+    assert arre_rad(R_pred, R_gt, norm="frobenius") == pytest.approx(0.3 * np.sqrt(2), abs=1e-12)
+    # The Frobenius variant is literally ||logm(R_pred^T R_gt)||_F.
+    R_pred = rot([0, 1, 0], 0.1)
+    fro = np.linalg.norm(logm(R_pred.T @ R_gt).real)
+    assert arre_rad(R_pred, R_gt, norm="frobenius") == pytest.approx(fro, rel=1e-9)
+    # Mean over windows; tiny and near-pi angles stay accurate.
+    Rs = np.stack([rot([0, 0, 1], 1e-7), rot([1, 0, 0], np.pi - 1e-4)])
+    assert arre_rad(np.stack([np.eye(3)] * 2), Rs) == pytest.approx((1e-7 + np.pi - 1e-4) / 2, rel=1e-9)
+    assert rotation_angle_rad(rot([0, 0, 1], 1e-7)) == pytest.approx(1e-7, rel=1e-6)
+    with pytest.raises(MetricsError, match="unknown ARRE norm"):
+        arre_rad(R_pred, R_gt, norm="l1")
+    with pytest.raises(MetricsError, match="matching"):
+        arre_rad(np.eye(3), np.stack([np.eye(3)]))
+
+
+def test_arpe_cases():
+    assert arpe_deg([1, 0, 0], [0, 2, 0]) == pytest.approx(90.0)
+    assert arpe_deg([1, 1, 0], [3, 3, 0]) == pytest.approx(0.0, abs=1e-6)
+    assert arpe_deg([1, 0, 0], [-1, 0, 0]) == pytest.approx(180.0)
+    assert arpe_deg([[1, 0, 0], [1, 0, 0]], [[0, 0, 5], [1, 1, 0]]) == pytest.approx((90 + 45) / 2)
+    with pytest.raises(MetricsError, match="zero translations"):
+        arpe_deg([0, 0, 0], [1, 0, 0])
+
+
+def test_relative_pose_and_interpolation():
+    T0 = pose(rot([0, 0, 1], np.pi / 2), [1.0, 0.0, 0.0])
+    T1 = pose(rot([0, 0, 1], np.pi / 2), [1.0, 2.0, 0.0])
+    rel = relative_pose(T0, T1)
+    # Moving +2 along world y = camera 0's +x axis (camera x is world y after the 90 deg yaw).
+    np.testing.assert_allclose(rel[:3, :3], np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(rel[:3, 3], [2.0, 0.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(T0 @ rel, T1, atol=1e-12)
+    batch = relative_pose(np.stack([T0, T1]), np.stack([T1, T0]))
+    np.testing.assert_allclose(batch[1], np.linalg.inv(T1) @ T0, atol=1e-12)
+    with pytest.raises(MetricsError, match="last row"):
+        relative_pose(np.zeros((4, 4)), T0)
+    ts = np.array([0.0, 1.0])
+    poses = np.stack([pose(np.eye(3), [0, 0, 0]), pose(rot([0, 0, 1], 0.2), [2.0, 4.0, 0.0])])
+    mid = pose_at(ts, poses, 0.25)
+    np.testing.assert_allclose(mid[:3, 3], [0.5, 1.0, 0.0])
+    assert rotation_angle_rad(mid[:3, :3]) == pytest.approx(0.05)
+    np.testing.assert_allclose(pose_at(ts, poses, 1.0), poses[1])
+    with pytest.raises(MetricsError, match="outside"):
+        pose_at(ts, poses, 1.5)
+
+
+def test_protocol_is_frozen_dataclass():
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        STD.outlier_px = 5.0

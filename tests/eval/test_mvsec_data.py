@@ -1,0 +1,282 @@
+"""MVSEC data files: writer/reader round trip, lazy slicing, time search, frame windows, bad files."""
+
+from __future__ import annotations
+
+import pickle
+
+import h5py
+import numpy as np
+import pytest
+
+from eval.mvsec import DEFAULT_SENSOR_SIZE, MvsecData, MvsecFormatError, write_mvsec_data
+
+H, W = 12, 16
+
+
+def _events(n: int, seed: int, t_start: float = 1.5e9) -> np.ndarray:
+    """(n, 4) MVSEC rows with repeated timestamps (microsecond grid) to exercise ties."""
+    rng = np.random.default_rng(seed)
+    t = t_start + np.sort(rng.integers(0, 200_000, n)) * 1e-6
+    return np.stack([rng.integers(0, W, n), rng.integers(0, H, n), t, rng.choice([-1.0, 1.0], n)], axis=1)
+
+
+def _sequence(tmp_path, n: int = 6000, frames: int = 9, right: bool = True, name: str = "seq_data.hdf5"):
+    ev = _events(n, 0)
+    t = ev[:, 2]
+    # the first frame comes before any event (index -1), one frame sits exactly on an event time
+    ts = np.linspace(t[0] - 0.01, t[-1] - 0.001, frames)
+    ts[4] = t[n // 2]
+    ts.sort()
+    img = np.random.default_rng(1).integers(0, 256, (frames, H, W)).astype(np.uint8)
+    cams = {"left": {"events": ev, "image_raw": img, "image_raw_ts": ts}}
+    if right:
+        cams["right"] = {"events": _events(n // 2, 2), "image_raw": None, "image_raw_ts": None}
+    imu = (np.random.default_rng(3).normal(size=(20, 6)), np.linspace(t[0], t[-1], 20))
+    path = write_mvsec_data(tmp_path / name, cams, imu=imu)
+    return path, ev, ts, img, imu
+
+
+def test_round_trip(tmp_path):
+    path, ev, ts, img, imu = _sequence(tmp_path)
+    with h5py.File(path, "r") as f:
+        assert f["davis/left/events"].dtype == np.float64 and f["davis/left/events"].shape == ev.shape
+        assert f["davis/left/image_raw"].compression == "lzf" and f["davis/left/image_raw"].chunks == (
+            1,
+            H,
+            W,
+        )
+        assert f["davis/left/image_raw_event_inds"].dtype == np.int64
+        assert "image_raw" not in f["davis/right"]
+    with MvsecData(path) as data:
+        assert data.sensor_size == (H, W) and data.num_events == len(ev)
+        np.testing.assert_array_equal(data.image_ts, ts)
+        np.testing.assert_array_equal(data.images(2, 5), img[2:5])
+        naive = np.array([np.count_nonzero(ev[:, 2] < s) - 1 for s in ts])  # last event before each frame
+        np.testing.assert_array_equal(data.image_event_inds, naive)
+        assert naive[0] == -1
+        e = data.events(100, 250)
+        np.testing.assert_array_equal(e.x, ev[100:250, 0].astype(np.float32))
+        np.testing.assert_array_equal(e.y, ev[100:250, 1].astype(np.float32))
+        np.testing.assert_array_equal(e.t, ev[100:250, 2])
+        np.testing.assert_array_equal(e.p, ev[100:250, 3].astype(np.int8))
+        assert e.sensor_size == (H, W)
+        got_imu = data.imu()
+        np.testing.assert_array_equal(got_imu[0], imu[0])
+        np.testing.assert_array_equal(got_imu[1], imu[1])
+    right = MvsecData(path, "right")
+    assert (
+        right.sensor_size == DEFAULT_SENSOR_SIZE and right.num_events == len(ev) // 2 and right.imu() is None
+    )
+    right.close()
+
+
+def test_search_time_matches_numpy_and_reads_little(tmp_path, monkeypatch):
+    path, ev, _, _, _ = _sequence(tmp_path, n=20000)
+    t = ev[:, 2]
+    data = MvsecData(path)
+    queries = np.concatenate(
+        [t[[0, 1, 7, 4095, 4096, 9999, len(t) - 1]], t[[0, 5000]] + 5e-7, [t[0] - 1, t[-1] + 1]]
+    )
+    reads = []
+    original = h5py.Dataset.__getitem__
+
+    def counting(self, sel):
+        out = original(self, sel)
+        if self.name.endswith("/events"):
+            reads.append(np.size(out))
+        return out
+
+    monkeypatch.setattr(h5py.Dataset, "__getitem__", counting)
+    for q in queries:
+        assert data.search_time(q) == np.searchsorted(t, q, side="left"), q
+    # per query: single values while bisecting, then one block of at most 4096 times
+    assert max(reads) <= 4096 and sum(reads) <= len(queries) * (4096 + 40)
+    reads.clear()
+    e = data.events_between_times(t[300], t[900])
+    np.testing.assert_array_equal(e.t, t[(t >= t[300]) & (t < t[900])])
+    # slicing reads exactly the requested rows, never the whole dataset
+    assert reads[-1] == 4 * len(e) and max(reads) <= 4096
+    data.close()
+
+
+def test_frame_windows_hold_the_events_of_the_half_open_span(tmp_path):
+    path, ev, ts, _, _ = _sequence(tmp_path)
+    t = ev[:, 2]
+    data = MvsecData(path)
+    for dt in (1, 4):
+        windows = data.frame_windows(dt)
+        assert len(windows) == len(ts) - dt
+        for i, (t0, t1, e0, e1) in enumerate(windows):
+            assert (t0, t1) == (ts[i], ts[i + dt])
+            mask = (t >= t0) & (t < t1)
+            assert (e0, e1) == (np.flatnonzero(mask)[0], np.flatnonzero(mask)[-1] + 1)
+            np.testing.assert_array_equal(data.events(e0, e1).t, t[mask])
+    assert [w[0] for w in data.frame_windows(1, step=3, start=1)] == [ts[1], ts[4], ts[7]]
+    assert len(data.frame_windows(1, stop=3)) == 3
+    with pytest.raises(ValueError, match="dt must be >= 1"):
+        data.frame_windows(0)
+    data.close()
+
+
+def test_pickles_as_path_and_reopens(tmp_path):
+    path, ev, _, _, _ = _sequence(tmp_path)
+    data = MvsecData(path, "left").open()
+    clone = pickle.loads(pickle.dumps(data))
+    assert clone._file is None  # no handle travels
+    np.testing.assert_array_equal(clone.events(10, 20).t, ev[10:20, 2])
+    clone.close()
+    data.close()
+
+
+def test_bad_files_give_clear_errors(tmp_path):
+    path, ev, _, _, _ = _sequence(tmp_path, right=False)
+    with pytest.raises(MvsecFormatError, match="no such file"):
+        MvsecData(tmp_path / "missing_data.hdf5").open()
+    text = tmp_path / "text_data.hdf5"
+    text.write_text("not hdf5")
+    with pytest.raises(MvsecFormatError, match="text_data.hdf5: cannot open as HDF5"):
+        MvsecData(text).open()
+    half = tmp_path / "half_data.hdf5"
+    blob = path.read_bytes()
+    half.write_bytes(blob[: len(blob) // 2])
+    with pytest.raises(MvsecFormatError, match="half_data.hdf5"):
+        with MvsecData(half) as d:
+            d.events(0, d.num_events)
+    with pytest.raises(MvsecFormatError, match=r"camera 'right' absent .*cameras present: \['left'\]"):
+        MvsecData(path, "right").open()
+    with pytest.raises(MvsecFormatError, match="camera must be one of"):
+        MvsecData(path, "center")
+    with pytest.raises(
+        MvsecFormatError, match=r"sensor size 10x16 \(H x W\) does not match the file's frames, 12x16"
+    ):
+        MvsecData(path, sensor_size=(10, 16)).open()
+
+
+def _edit(path, fn):
+    with h5py.File(path, "a") as f:
+        fn(f)
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (lambda f: f.__delitem__("davis/left/events"), "davis/left/events: missing key"),
+        (
+            lambda f: (
+                f.__delitem__("davis/left/events"),
+                f.create_dataset("davis/left/events", data=np.zeros((5, 3))),
+            ),
+            r"davis/left/events: must have shape \(N, 4\)",
+        ),
+        (
+            lambda f: (
+                f.__delitem__("davis/left/events"),
+                f.create_dataset("davis/left/events", data=np.zeros((5, 4), np.int32)),
+            ),
+            "davis/left/events: must be floating point",
+        ),
+        (
+            lambda f: (
+                f.__delitem__("davis/left/image_raw"),
+                f.create_dataset("davis/left/image_raw", data=np.zeros((9, H, W), np.float32)),
+            ),
+            "davis/left/image_raw: must be uint8",
+        ),
+        (
+            lambda f: (
+                f.__delitem__("davis/left/image_raw_ts"),
+                f.create_dataset("davis/left/image_raw_ts", data=np.zeros(4)),
+            ),
+            "image_raw_ts: has 4 entries but image_raw has 9 frames",
+        ),
+    ],
+)
+def test_wrong_keys_shapes_dtypes(tmp_path, edit, message):
+    path, _, _, _, _ = _sequence(tmp_path, right=False)
+    _edit(path, edit)
+    with pytest.raises(MvsecFormatError, match=message):
+        MvsecData(path).open()
+
+
+def test_bad_content_is_named(tmp_path):
+    path, ev, ts, _, _ = _sequence(tmp_path, right=False)
+
+    # indices that do not follow searchsorted(t, ts) - 1
+    def shift(f):
+        f["davis/left/image_raw_event_inds"][5] += 3
+
+    _edit(path, shift)
+    with pytest.warns(UserWarning, match="frame 5: index .* is not the last event before"):
+        windows = MvsecData(path).frame_windows(1)
+    t = ev[:, 2]  # the windows come from the event times instead
+    assert [(e0, e1) for _, _, e0, e1 in windows] == [
+        (np.count_nonzero(t < ts[i]), np.count_nonzero(t < ts[i + 1])) for i in range(len(ts) - 1)
+    ]
+    # a missing time key is named when it is needed
+    _edit(path, lambda f: f.__delitem__("davis/left/image_raw_ts"))
+    with pytest.raises(MvsecFormatError, match="davis/left/image_raw_ts: missing key"):
+        MvsecData(path).frame_windows(1)
+    # events outside the sensor size (no frames: the size is given)
+    bad = ev.copy()
+    bad[7, 0] = 40
+    p2 = write_mvsec_data(tmp_path / "wide_data.hdf5", {"left": {"events": bad}})
+    data = MvsecData(p2, sensor_size=(H, W))
+    data.events(0, 7)
+    with pytest.raises(
+        MvsecFormatError, match=r"davis/left/events: rows \[0, 10\): .*outside the sensor 12x16"
+    ):
+        data.events(0, 10)
+    data.close()
+
+
+def test_writer_validates_and_is_atomic(tmp_path):
+    ev = _events(100, 5)
+    with pytest.raises(MvsecFormatError, match="not sorted"):
+        write_mvsec_data(tmp_path / "a_data.hdf5", {"left": {"events": ev[::-1]}})
+    bad = ev.copy()
+    bad[3, 3] = 0
+    with pytest.raises(MvsecFormatError, match="polarity"):
+        write_mvsec_data(tmp_path / "a_data.hdf5", {"left": {"events": bad}})
+    with pytest.raises(MvsecFormatError, match=r"shape \(N, 4\)"):
+        write_mvsec_data(tmp_path / "a_data.hdf5", {"left": {"events": ev[:, :3]}})
+    with pytest.raises(MvsecFormatError, match="image_raw given without image_raw_ts"):
+        write_mvsec_data(
+            tmp_path / "a_data.hdf5", {"left": {"events": ev, "image_raw": np.zeros((1, H, W), np.uint8)}}
+        )
+    with pytest.raises(MvsecFormatError, match="camera must be one of"):
+        write_mvsec_data(tmp_path / "a_data.hdf5", {"top": {"events": ev}})
+    assert list(tmp_path.iterdir()) == []
+    path = write_mvsec_data(
+        tmp_path / "a_data.hdf5", {"left": {"events": ev, "image_raw_ts": ev[[0, 50], 2]}}
+    )
+    assert [p.name for p in tmp_path.iterdir()] == ["a_data.hdf5"]
+    with MvsecData(path) as d:
+        assert d.image_event_inds.tolist() == [-1, np.count_nonzero(ev[:, 2] < ev[50, 2]) - 1]
+        assert d.frame_windows(1) == [(ev[0, 2], ev[50, 2], 0, np.count_nonzero(ev[:, 2] < ev[50, 2]))]
+
+
+def test_sensor_size_of_a_camera_without_frames(tmp_path):
+    ev = _events(200, 7)
+    path = write_mvsec_data(
+        tmp_path / "s_data.hdf5",
+        {
+            "left": {"events": ev, "image_raw_ts": ev[[0, 100], 2], "sensor_size": (H, W)},
+            "right": {"events": ev},
+        },
+    )
+    assert MvsecData(path).sensor_size == (H, W)
+    assert MvsecData(path, "right").sensor_size == DEFAULT_SENSOR_SIZE
+    with pytest.raises(MvsecFormatError, match="outside the sensor 5x16"):
+        write_mvsec_data(tmp_path / "t_data.hdf5", {"left": {"events": ev, "sensor_size": (5, W)}})
+    with pytest.raises(MvsecFormatError, match="differs from the frames"):
+        write_mvsec_data(
+            tmp_path / "t_data.hdf5",
+            {
+                "left": {
+                    "events": ev,
+                    "image_raw": np.zeros((1, H, W), np.uint8),
+                    "image_raw_ts": ev[:1, 2],
+                    "sensor_size": (H, W + 1),
+                }
+            },
+        )

@@ -1,0 +1,171 @@
+"""MVSEC ground-truth file: round trip, lazy reads, EV-FlowNet npz, and clear errors."""
+
+import h5py
+import numpy as np
+import pytest
+
+from eval import mvsec_gt
+from eval.mvsec_gt import FlowDistSequence, MvsecGT, MvsecGTError, load_evflownet_flow_npz, write_mvsec_gt
+
+H, W = 6, 8
+
+
+def sample(rng, n_depth=3, n_pose=4, n_flow=5):
+    depth = rng.uniform(1, 30, (n_depth, H, W)).astype(np.float32)
+    depth[0, 0, 0] = np.nan
+    depth[1, 2, 3] = np.inf
+    pose = np.tile(np.eye(4), (n_pose, 1, 1))
+    pose[:, :3, 3] = rng.normal(size=(n_pose, 3))
+    return dict(
+        depth_image_rect=depth, depth_image_rect_ts=10.0 + np.arange(n_depth) * 0.05,
+        pose=pose, pose_ts=10.0 + np.arange(n_pose) * 0.01,
+        flow_dist=rng.normal(size=(n_flow, 2, H, W)), flow_dist_ts=10.0 + np.arange(n_flow) * 0.05,
+    )
+
+
+def test_round_trip_required_and_optional(tmp_path):
+    rng = np.random.default_rng(0)
+    d = sample(rng)
+    odo = d["pose"].copy()
+    odo[:, 0, 3] += 1.0
+    raw = d["depth_image_rect"] + 1.0
+    blended = rng.integers(0, 255, (3, H, W, 3), dtype=np.uint8)
+    path = write_mvsec_gt(tmp_path / "seq_gt.hdf5", **d, odometry=odo, odometry_ts=d["pose_ts"],
+                          depth_image_raw=raw, blended_image_rect=blended)
+    with h5py.File(path) as f:
+        keys = set(f["davis/left"].keys())
+        assert f["davis/left/flow_dist"].dtype == np.float64
+        assert f["davis/left/depth_image_rect"].dtype == np.float32
+    assert {"depth_image_rect", "depth_image_rect_ts", "depth_image_raw", "depth_image_raw_ts", "pose",
+            "pose_ts", "odometry", "odometry_ts", "flow_dist", "flow_dist_ts", "blended_image_rect",
+            "blended_image_rect_ts"} == keys
+    with MvsecGT(path) as gt:
+        assert gt.sensor_size == (H, W)
+        assert gt.n_flow == 5 and gt.n_depth == 3
+        np.testing.assert_array_equal(gt.flow_dist_ts, d["flow_dist_ts"])
+        for i in range(5):
+            np.testing.assert_array_equal(gt.flow_dist(i), d["flow_dist"][i])
+        np.testing.assert_array_equal(gt.depth_ts, d["depth_image_rect_ts"])
+        np.testing.assert_array_equal(gt.depth(1), d["depth_image_rect"][1])  # NaN/inf kept
+        np.testing.assert_array_equal(gt.depth(1, raw=True), raw[1])
+        np.testing.assert_array_equal(gt.pose_ts, d["pose_ts"])
+        np.testing.assert_array_equal(gt.poses(), d["pose"])
+        np.testing.assert_array_equal(gt.odometry(), odo)
+        np.testing.assert_array_equal(gt.odometry_ts, d["pose_ts"])
+        assert gt.flow_dist(2).shape == (2, H, W)
+
+
+def test_missing_key_named(tmp_path):
+    rng = np.random.default_rng(1)
+    path = write_mvsec_gt(tmp_path / "a_gt.hdf5", **sample(rng))
+    with h5py.File(path, "a") as f:
+        del f["davis/left/flow_dist_ts"]
+    with MvsecGT(path) as gt:
+        with pytest.raises(MvsecGTError, match=r"a_gt\.hdf5.*davis/left/flow_dist_ts"):
+            _ = gt.flow_dist_ts
+        with pytest.raises(MvsecGTError, match="davis/left/odometry"):
+            gt.odometry()
+        with pytest.raises(MvsecGTError, match="out of range"):
+            gt.flow_dist(5)
+
+
+def test_reader_rejects_other_files(tmp_path):
+    with pytest.raises(MvsecGTError, match="not found"):
+        MvsecGT(tmp_path / "none.hdf5")
+    (tmp_path / "text.hdf5").write_text("hello")
+    with pytest.raises(MvsecGTError, match="not a readable HDF5"):
+        MvsecGT(tmp_path / "text.hdf5")
+    with h5py.File(tmp_path / "other.hdf5", "w") as f:
+        f["x"] = 1
+    with pytest.raises(MvsecGTError, match="missing group 'davis/left'"):
+        MvsecGT(tmp_path / "other.hdf5")
+
+
+def test_reader_flags_mismatched_resolution_and_ts_length(tmp_path):
+    rng = np.random.default_rng(2)
+    path = write_mvsec_gt(tmp_path / "b_gt.hdf5", **sample(rng))
+    with h5py.File(path, "a") as f:
+        del f["davis/left/depth_image_rect"]
+        f["davis/left/depth_image_rect"] = np.ones((3, H + 1, W), np.float32)
+        del f["davis/left/pose_ts"]
+        f["davis/left/pose_ts"] = np.arange(3.0)
+    with MvsecGT(path) as gt:
+        with pytest.raises(MvsecGTError, match="mismatched resolution"):
+            _ = gt.sensor_size
+        with pytest.raises(MvsecGTError, match="pose_ts has shape"):
+            _ = gt.pose_ts
+
+
+@pytest.mark.parametrize("change, message", [
+    (dict(flow_dist=np.zeros((5, 2, H, W + 1))), "resolution"),
+    (dict(flow_dist=np.zeros((5, 3, H, W))), r"\(F, 2, H, W\)"),
+    (dict(flow_dist_ts=np.arange(4.0)), "flow_dist_ts: expected shape"),
+    (dict(flow_dist_ts=np.array([0.0, 1.0, 1.0, 2.0, 3.0])), "strictly increasing"),
+    (dict(pose=np.zeros((4, 4, 4))), "last row"),
+    (dict(pose_ts=np.array([0.0, 2.0, 1.0, 3.0])), "not sorted"),
+    (dict(depth_image_rect=np.zeros((3, H))), r"\(D, H, W\)"),
+    (dict(depth_image_rect_ts=np.array([0.0, np.nan, 1.0])), "NaN"),
+    (dict(odometry=np.tile(np.eye(4), (2, 1, 1))), "together"),
+    (dict(depth_image_raw=np.zeros((3, H, W + 1))), "depth_image_raw"),
+])
+def test_writer_rejects_bad_input_and_writes_nothing(tmp_path, change, message):
+    rng = np.random.default_rng(3)
+    d = sample(rng)
+    d.update(change)
+    with pytest.raises(MvsecGTError, match=message):
+        write_mvsec_gt(tmp_path / "bad_gt.hdf5", **d)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_writer_rejects_nan_flow(tmp_path):
+    d = sample(np.random.default_rng(4))
+    d["flow_dist"][1, 0, 2, 2] = np.nan
+    with pytest.raises(MvsecGTError, match="flow_dist: holds NaN"):
+        write_mvsec_gt(tmp_path / "n_gt.hdf5", **d)
+
+
+def test_atomic_write_keeps_old_file_on_failure(tmp_path, monkeypatch):
+    rng = np.random.default_rng(5)
+    path = write_mvsec_gt(tmp_path / "c_gt.hdf5", **sample(rng))
+    before = path.read_bytes()
+
+    class Boom(RuntimeError):
+        pass
+
+    real = h5py.Group.create_dataset
+    calls = {"n": 0}
+
+    def failing(self, *args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise Boom("disk full")
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(mvsec_gt.h5py.Group, "create_dataset", failing)
+    with pytest.raises(Boom):
+        write_mvsec_gt(path, **sample(rng))
+    assert path.read_bytes() == before
+    assert [p.name for p in tmp_path.iterdir()] == ["c_gt.hdf5"]
+
+
+def test_evflownet_npz(tmp_path):
+    rng = np.random.default_rng(6)
+    ts = 5.0 + np.arange(4) * 0.05
+    x = rng.normal(size=(4, H, W))
+    y = rng.normal(size=(4, H, W))
+    np.savez(tmp_path / "s_gt_flow_dist.npz", timestamps=ts, x_flow_dist=x, y_flow_dist=y)
+    seq = load_evflownet_flow_npz(tmp_path / "s_gt_flow_dist.npz")
+    assert isinstance(seq, FlowDistSequence)
+    assert seq.sensor_size == (H, W) and seq.n_flow == 4
+    np.testing.assert_array_equal(seq.flow_dist_ts, ts)
+    np.testing.assert_array_equal(seq.flow_dist(2), np.stack([x[2], y[2]]))
+    with pytest.raises(MvsecGTError, match="out of range"):
+        seq.flow_dist(4)
+    np.savez(tmp_path / "bad.npz", timestamps=ts, x_flow_dist=x)
+    with pytest.raises(MvsecGTError, match=r"bad\.npz: missing key 'y_flow_dist'"):
+        load_evflownet_flow_npz(tmp_path / "bad.npz")
+    np.savez(tmp_path / "short.npz", timestamps=ts[:3], x_flow_dist=x, y_flow_dist=y)
+    with pytest.raises(MvsecGTError, match="timestamps has shape"):
+        load_evflownet_flow_npz(tmp_path / "short.npz")
+    with pytest.raises(MvsecGTError, match="not found"):
+        load_evflownet_flow_npz(tmp_path / "none.npz")

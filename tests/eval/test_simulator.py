@@ -1,0 +1,302 @@
+"""Tests of the event-camera simulator (eval/simulator): exact GT, events consistent with it, stereo,
+determinism, MVSEC round trip and the 120 Hz flashing light."""
+
+from __future__ import annotations
+
+import h5py
+import numpy as np
+import pytest
+
+from cmax.loss_kernels import polarity_channel, timestamp_loss
+from eval.simulator import SimConfig, build_scene, list_scenes, run_simulation, simulate
+from eval.simulator.camera import (
+    PinholeCamera,
+    StereoRig,
+    exp_so3,
+    flow_from_depth,
+    make_pose,
+    project_points,
+)
+from eval.simulator.dvs import DvsPixels
+from eval.simulator.renderer import render
+
+SMALL = SimConfig(camera_scale=0.3, progress=False)
+
+
+@pytest.fixture(scope="module")
+def indoor():
+    return run_simulation("indoor_flying", 0.3, seed=0, config=SimConfig(camera_scale=0.3, speed_scale=2.0,
+                                                                         progress=False))
+
+
+def _naive_depth(scene, cam, T, x, y):
+    """Reference ray cast for one pixel: loop over every rectangle, keep the nearest hit."""
+    R, c = T[:3, :3], T[:3, 3]
+    d = R @ np.array([(x - cam.cx) / cam.f, (y - cam.cy) / cam.f, 1.0])
+    best = np.nan
+    for row in scene.planes:
+        p0, eu, ev, su, sv = row[0:3], row[3:6], row[6:9], row[9], row[10]
+        n = np.cross(eu, ev)
+        den = n @ d
+        if abs(den) < 1e-12:
+            continue
+        s = n @ (p0 - c) / den
+        hit = c + s * d - p0
+        if s > 0.05 and 0 <= hit @ eu <= su and 0 <= hit @ ev <= sv and not (s >= best):
+            best = s
+    return best
+
+
+def test_scenes_listed():
+    assert set(list_scenes()) >= {"indoor_flying", "outdoor_driving", "rotation", "flashing"}
+    with pytest.raises(ValueError, match="unknown scene"):
+        build_scene("nope", 1.0)
+    with pytest.raises(ValueError, match="duration_s"):
+        run_simulation("rotation", -1.0, config=SMALL)
+    with pytest.raises(ValueError, match="contrast_threshold"):
+        SimConfig(contrast_threshold=0.0)
+    with pytest.raises(ValueError, match="seed"):
+        run_simulation("rotation", 0.1, seed=-3, config=SMALL)
+
+
+@pytest.mark.parametrize("scene", ["indoor_flying", "outdoor_driving", "rotation"])
+def test_render_depth_matches_naive_ray_cast(scene):
+    sc, traj = build_scene(scene, 1.0, seed=3)
+    cam = SMALL.camera
+    T = traj.pose(0.37)
+    _, Z = render(sc, cam, T, 0.37)
+    hood = cam.height if sc.hood_from_row is None else int(round(sc.hood_from_row * cam.height))
+    assert (scene == "outdoor_driving") == (hood < cam.height)
+    assert np.all(np.isnan(Z[hood:]))
+    rng = np.random.default_rng(0)
+    for x, y in zip(rng.integers(0, cam.width, 25), rng.integers(0, hood, 25), strict=True):
+        ref = _naive_depth(sc, cam, T, float(x), float(y))
+        if np.isnan(ref):
+            assert np.isnan(Z[y, x])
+        else:
+            assert Z[y, x] == pytest.approx(ref, rel=1e-9)
+
+
+def test_flow_from_depth_hand_projection():
+    cam = PinholeCamera(40, 30, 35.0, 19.2, 14.7)
+    rng = np.random.default_rng(1)
+    depth = rng.uniform(1.0, 5.0, cam.shape)
+    depth[3, 4] = np.nan
+    T0 = make_pose(exp_so3([0.1, -0.2, 0.05]), [0.3, -0.1, 0.2])
+    T1 = make_pose(exp_so3([0.12, -0.18, 0.02]), [0.35, -0.05, 0.1])
+    flow = flow_from_depth(cam, depth, T0, T1)
+    for x, y in [(0, 0), (39, 29), (7, 21), (20, 15)]:
+        Z = depth[y, x]
+        Pc = np.array([(x - cam.cx) * Z / cam.f, (y - cam.cy) * Z / cam.f, Z])
+        Pw = T0[:3, :3] @ Pc + T0[:3, 3]
+        Q = T1[:3, :3].T @ (Pw - T1[:3, 3])
+        u = cam.f * Q[0] / Q[2] + cam.cx - x
+        v = cam.f * Q[1] / Q[2] + cam.cy - y
+        assert flow[:, y, x] == pytest.approx([u, v], abs=1e-9)
+    assert np.all(flow[:, 3, 4] == 0)
+
+
+def test_gt_flow_is_displacement_of_projected_points(indoor):
+    r = indoor
+    cam = r.rig.camera
+    assert r.flow_dist.shape == (len(r.gt_ts), 2) + cam.shape
+    assert np.allclose(np.diff(r.gt_ts), 1 / 20)
+    i = 2
+    Z = r.depth[i].astype(np.float64)
+    ys, xs = np.nonzero(np.isfinite(Z))
+    sel = np.random.default_rng(0).choice(len(xs), 30, replace=False)
+    xs, ys = xs[sel], ys[sel]
+    Zs = r.depth[i][ys, xs].astype(np.float64)
+    # back-project at ts[i] by hand, project with the pose at ts[i+1] (trajectory evaluated independently)
+    T0 = r.trajectory.pose(r.gt_ts[i] - r.config.t_start_s)
+    T1 = r.trajectory.pose(r.gt_ts[i + 1] - r.config.t_start_s)
+    assert np.allclose(T0, r.pose[i]) and np.allclose(T1, r.pose[i + 1])
+    Pc = np.stack([(xs - cam.cx) / cam.f * Zs, (ys - cam.cy) / cam.f * Zs, Zs], axis=1)
+    Pw = Pc @ T0[:3, :3].T + T0[:3, 3]
+    px, py, _ = project_points(cam, T1, Pw)
+    # depth is stored as float32 in the GT: compare the float64 flow against float32-depth points loosely
+    assert np.allclose(r.flow_dist[i, 0][ys, xs], px - xs, atol=2e-4)
+    assert np.allclose(r.flow_dist[i, 1][ys, xs], py - ys, atol=2e-4)
+    assert np.all(r.flow_dist[i][:, ~np.isfinite(r.depth[i])] == 0)
+    # and the flow is not trivially zero
+    assert np.median(np.hypot(*r.flow_dist[i][:, ys, xs])) > 0.2
+
+
+def test_warping_by_gt_flow_lowers_timestamp_loss(indoor):
+    r = indoor
+    cam = r.rig.camera
+    ev = r.events["left"]
+    for i in (1, 3):
+        t0, t1 = r.gt_ts[i], r.gt_ts[i + 1]
+        w = ev[(ev[:, 2] >= t0) & (ev[:, 2] < t1)]
+        assert len(w) > 1000
+        x, y = w[:, 0].astype(int), w[:, 1].astype(int)
+        # flow_dist[i] is the displacement over [ts[i], ts[i+1]] = this window: px per window already
+        u = r.flow_dist[i, 0][y, x]
+        v = r.flow_dist[i, 1][y, x]
+        tau = (w[:, 2] - t0) / (t1 - t0)
+        pol = polarity_channel(w[:, 3])
+        args = (w[:, 0], w[:, 1], tau, pol)
+        def loss(a, b, args=args):
+            return timestamp_loss(*args, a, b, cam.shape, grad=False)
+
+        loss_gt = loss(u, v)
+        assert loss_gt < 0.93 * loss(0 * u, 0 * v)
+        # the GT sits near the minimum along its own direction, and beats a rotated / reversed flow
+        assert loss_gt < loss(0.5 * u, 0.5 * v) and loss_gt < loss(1.5 * u, 1.5 * v)
+        assert loss_gt < 0.95 * loss(-v, u) and loss_gt < 0.95 * loss(-u, -v)
+
+
+def test_stereo_disparity_equals_f_b_over_depth():
+    rig = StereoRig(SMALL.camera, 0.0999)
+    cam = rig.camera
+    sc, traj = build_scene("indoor_flying", 1.0, seed=0)
+    Tl = traj.pose(0.2)
+    Tr = rig.right_pose(Tl)
+    assert np.allclose(np.linalg.inv(Tl) @ Tr[:, 3], [0.0999, 0, 0, 1])
+    _, Zl = render(sc, cam, Tl)
+    _, Zr = render(sc, cam, Tr)
+    ys, xs = np.nonzero(np.isfinite(Zl))
+    Z = Zl[ys, xs]
+    Pc = np.stack([(xs - cam.cx) / cam.f * Z, (ys - cam.cy) / cam.f * Z, Z], axis=1)
+    Pw = Pc @ Tl[:3, :3].T + Tl[:3, 3]
+    xr, yr, zr = project_points(cam, Tr, Pw)
+    assert np.allclose(xs - xr, cam.f * 0.0999 / Z)     # disparity = f b / Z
+    assert np.allclose(yr, ys) and np.allclose(zr, Z)   # rectified: same row, same depth
+    # the right render sees the same surface there (up to the nearest-pixel lookup at edges)
+    xi = np.round(xr).astype(int)
+    ok = (xi >= 0) & (xi < cam.width)
+    rel = np.abs(Zr[ys[ok], xi[ok]] - Z[ok]) / Z[ok]
+    assert np.mean(rel < 0.02) > 0.9
+
+
+def test_dvs_pixel_matches_hand_computed_crossings():
+    rng = np.random.default_rng(0)
+    px = DvsPixels.create(np.zeros((1, 1)), rng, threshold=0.25, sigma=0.0, refractory_s=0.0)
+    px.L_ref[:] = 0.0
+    x, y, t, p = px.step(np.zeros((1, 1)), np.ones((1, 1)), 10.0, 11.0)
+    assert np.allclose(t, [10.25, 10.5, 10.75, 11.0]) and np.all(p == 1) and np.all(x == 0)
+    x, y, t, p = px.step(np.ones((1, 1)), np.full((1, 1), 0.4), 11.0, 12.0)  # down by 0.6: 2 crossings
+    assert np.allclose(t, [11.0 + 0.25 / 0.6, 11.0 + 0.5 / 0.6]) and np.all(p == -1)
+    assert px.L_ref[0] == pytest.approx(0.5)
+    # refractory 0.3 s: crossings at 0.25, 0.5, 0.75, 1.0 -> 0.25 and 0.75 survive
+    px = DvsPixels.create(np.zeros((1, 1)), rng, threshold=0.25, sigma=0.0, refractory_s=0.3)
+    px.L_ref[:] = 0.0
+    _, _, t, _ = px.step(np.zeros((1, 1)), np.ones((1, 1)), 0.0, 1.0)
+    assert np.allclose(t, [0.25, 0.75])
+
+
+def test_events_layout(indoor):
+    r = indoor
+    H, W = r.rig.camera.shape
+    for side in ("left", "right"):
+        ev = r.events[side]
+        assert ev.dtype == np.float64 and ev.shape[1] == 4 and len(ev) > 10000
+        assert np.all(np.diff(ev[:, 2]) >= 0)
+        assert np.all(ev[:, 0] == np.round(ev[:, 0])) and ev[:, 0].min() >= 0 and ev[:, 0].max() <= W - 1
+        assert ev[:, 1].min() >= 0 and ev[:, 1].max() <= H - 1
+        assert set(np.unique(ev[:, 3])) == {-1.0, 1.0}
+        assert ev[0, 2] >= 1000.0 and ev[-1, 2] <= 1000.3 + 1e-9
+        us = (ev[:, 2] - 1000.0) * 1e6
+        assert np.allclose(us, np.round(us), atol=1e-3)   # microsecond timestamps
+    assert r.frames["left"].shape == (len(r.frame_ts), H, W) and r.frames["left"].dtype == np.uint8
+    assert np.allclose(np.diff(r.frame_ts), 1 / 32)
+
+
+def test_determinism():
+    cfg = SimConfig(camera_scale=0.2, progress=False)
+    a = run_simulation("rotation", 0.1, seed=5, config=cfg)
+    b = run_simulation("rotation", 0.1, seed=5, config=cfg)
+    c = run_simulation("rotation", 0.1, seed=6, config=cfg)
+    for side in ("left", "right"):
+        assert np.array_equal(a.events[side], b.events[side])
+        assert np.array_equal(a.frames[side], b.frames[side])
+    assert np.array_equal(a.flow_dist, b.flow_dist) and np.array_equal(a.depth, b.depth, equal_nan=True)
+    assert not (a.events["left"].shape == c.events["left"].shape
+                and np.array_equal(a.events["left"], c.events["left"]))
+    assert not np.array_equal(a.frames["left"], c.frames["left"])
+
+
+def _h5_contents(path):
+    out = {}
+    with h5py.File(path, "r") as f:
+        f.visititems(lambda k, v: out.__setitem__(k, v[()]) if isinstance(v, h5py.Dataset) else None)
+    return out
+
+
+def test_write_and_read_back(tmp_path):
+    from eval.calibration import read_camchain, read_rectification_maps
+    from eval.mvsec import MvsecData
+    from eval.mvsec_gt import MvsecGT
+
+    cfg = SimConfig(camera_scale=0.2, progress=False)
+    paths = simulate("outdoor_driving", tmp_path / "a", name="drv", duration_s=0.15, seed=2, config=cfg)
+    mem = run_simulation("outdoor_driving", 0.15, seed=2, config=cfg)
+    assert paths["data"].name == "drv_data.hdf5" and paths["gt"].name == "drv_gt.hdf5"
+    for side in ("left", "right"):
+        with MvsecData(paths["data"], side) as d:
+            assert d.num_events == len(mem.events[side]) == paths["num_events"][side]
+            assert np.array_equal(d.events_array(0, d.num_events), mem.events[side])
+            assert np.array_equal(d.image_ts, mem.frame_ts)
+            assert np.array_equal(d.image_event_inds,
+                                  np.searchsorted(mem.events[side][:, 2], mem.frame_ts) - 1)
+    with MvsecGT(paths["gt"]) as g:
+        assert np.array_equal(g.flow_dist_ts, mem.gt_ts)
+        assert np.array_equal(g.flow_dist(1), mem.flow_dist[1])
+        assert np.array_equal(g.depth(1), mem.depth[1], equal_nan=True)
+        assert np.array_equal(g.poses(), mem.pose) and np.array_equal(g.odometry(), mem.pose)
+        assert np.array_equal(g.pose_ts, mem.gt_ts) and np.array_equal(g.depth_ts, mem.gt_ts)
+    stereo = read_camchain(paths["camchain"])
+    cam = cfg.camera
+    assert stereo.left.rectified_intrinsics == pytest.approx((cam.f, cam.f, cam.cx, cam.cy))
+    assert stereo.baseline_m == pytest.approx(0.0999)
+    maps = read_rectification_maps(paths["calib_dir"], "drv")
+    xx, yy = cam.pixel_grid()
+    assert np.array_equal(maps.left_x, xx) and np.array_equal(maps.right_y, yy)
+    # same seed, second folder: identical dataset contents
+    paths2 = simulate("outdoor_driving", tmp_path / "b", name="drv", duration_s=0.15, seed=2, config=cfg)
+    for key in ("data", "gt"):
+        a, b = _h5_contents(paths[key]), _h5_contents(paths2[key])
+        assert a.keys() == b.keys()
+        for k in a:
+            assert np.array_equal(a[k], b[k], equal_nan=a[k].dtype.kind == "f"), k
+
+
+def test_flashing_light_makes_120hz_events():
+    cfg = SimConfig(camera_scale=0.3, progress=False, speed_scale=1e-3, noise_rate_hz=0.0,
+                    hot_pixel_fraction=0.0, refractory_s=0.0)
+    r = run_simulation("flashing", 0.1, seed=0, config=cfg)
+    ev = r.events["left"]
+    assert len(ev) > 500
+    t = ev[:, 2] - cfg.t_start_s
+    # nearly static camera: the events are the lamps, positive while sin(2 pi 120 t) rises
+    rising = np.cos(2 * np.pi * 120.0 * t) > 0
+    assert np.mean(rising == (ev[:, 3] > 0)) > 0.97
+    # event rate spectrum peaks at 120 Hz
+    counts, _ = np.histogram(t, bins=1000, range=(0.0, 0.1))
+    spec = np.abs(np.fft.rfft(counts - counts.mean()))
+    freqs = np.fft.rfftfreq(1000, d=1e-4)
+    peak = freqs[np.argmax(spec)]
+    assert peak in (120.0, 240.0)   # events at both half-cycles: 240 Hz in the rate, 120 Hz per polarity
+    pos, _ = np.histogram(t[ev[:, 3] > 0], bins=1000, range=(0.0, 0.1))
+    spec_p = np.abs(np.fft.rfft(pos - pos.mean()))
+    assert freqs[np.argmax(spec_p)] == 120.0
+    # the events sit on the lamp pixels: the same scene without lamps is nearly silent
+    r0 = run_simulation("indoor_flying", 0.1, seed=0, config=cfg)
+    assert len(r0.events["left"]) < 0.05 * len(ev)
+
+
+def test_flicker_substeps_match_brute_force_rendering():
+    """The flicker is sub-stepped analytically between renders; forcing a render at every sub-step
+    (tiny motion steps) must give the same events up to the sampling of the sine."""
+    base = dict(camera_scale=0.2, progress=False, speed_scale=0.5, noise_rate_hz=0.0, hot_pixel_fraction=0.0)
+    a = run_simulation("flashing", 0.05, seed=1, config=SimConfig(**base))
+    b = run_simulation("flashing", 0.05, seed=1, config=SimConfig(**base, max_px_per_step=1e-6,
+                                                                  max_steps_per_chunk=64))
+    assert b.render_steps == 64 * 10 and a.render_steps < b.render_steps / 4
+    ea, eb = a.events["left"], b.events["left"]
+    assert abs(len(ea) - len(eb)) < 0.03 * len(eb)
+    H, W = a.rig.camera.shape
+    ca = np.bincount((ea[:, 1] * W + ea[:, 0]).astype(int), minlength=H * W)
+    cb = np.bincount((eb[:, 1] * W + eb[:, 0]).astype(int), minlength=H * W)
+    assert np.mean(np.abs(ca - cb) <= 1) > 0.97

@@ -1,0 +1,138 @@
+"""Result tables: layout, published rows, loading metrics.json folders, and conflicts."""
+
+import json
+
+import pytest
+
+from eval.tables import (
+    PUBLISHED_FLOW,
+    DepthRow,
+    EgomotionRow,
+    FlowRow,
+    TableError,
+    depth_table,
+    egomotion_table,
+    flow_table,
+    load_results,
+    tables_from_dirs,
+    write_text_atomic,
+)
+
+
+def ours():
+    return FlowRow("ours", {("outdoor_day1", 1): (0.3456, 0.04), ("indoor_flying1", 4): (2.1, 20.25)},
+                   protocol="evflownet")
+
+
+def test_published_numbers_are_the_papers():
+    zhu = next(r for r in PUBLISHED_FLOW if r.method == "Zhu et al. 2019")
+    evf = next(r for r in PUBLISHED_FLOW if r.method == "EV-FlowNet")
+    assert zhu.results[("outdoor_day1", 1)] == (0.32, 0.0)
+    assert zhu.results[("indoor_flying3", 4)] == (3.18, 47.8)
+    assert evf.results[("indoor_flying2", 1)] == (1.72, 15.1)
+    assert evf.results[("indoor_flying1", 4)] == (2.25, 24.7)
+    assert all(r.published for r in PUBLISHED_FLOW)
+
+
+def test_flow_table_markdown_layout():
+    text = flow_table([ours()], "markdown", include_published=True)
+    lines = text.splitlines()
+    assert lines[0] == ("| Block | Method | outdoor_day1 AEE | outdoor_day1 % Outlier | indoor_flying1 AEE | "
+                        "indoor_flying1 % Outlier | indoor_flying2 AEE | indoor_flying2 % Outlier | "
+                        "indoor_flying3 AEE | indoor_flying3 % Outlier |")
+    assert lines[2] == "| dt = 1 frame | ours | 0.35 | 0.0 | - | - | - | - | - | - |"
+    assert lines[3] == ("| dt = 1 frame | Zhu et al. 2019 (published) | 0.32 | 0.0 | 0.58 | 0.0 | "
+                        "1.02 | 4.0 | "
+                        "0.87 | 3.0 |")
+    assert lines[5] == "| dt = 4 frames | ours | - | - | 2.10 | 20.2 | - | - | - | - |"
+    assert lines[7].startswith("| dt = 4 frames | EV-FlowNet (published) | 1.23 | 7.3 | 2.25 | 24.7 |")
+    assert "Protocol: evflownet" in text
+    assert "(published)" not in flow_table([ours()], "markdown")
+    only_dt1 = FlowRow("fast", {("indoor_flying2", 1): (1.0, 2.0)})
+    text = flow_table([only_dt1])
+    assert "dt = 4 frames | fast" not in text and "dt = 1 frame | fast" in text
+
+
+def test_flow_table_latex():
+    text = flow_table([ours()], "latex", include_published=True)
+    assert r"\multicolumn{2}{c}{outdoor\_day1}" in text
+    assert r"\cmidrule(lr){2-3}" in text and r"\cmidrule(lr){8-9}" in text
+    assert r"Method & AEE & \% Outlier" in text
+    assert r"\multicolumn{9}{l}{dt = 4 frames} \\" in text
+    assert r"Zhu et al. 2019 (published) & 0.32 & 0.0 & 0.58 & 0.0 & 1.02 & 4.0 & 0.87 & 3.0 \\" in text
+    assert text.count(r"\midrule") == 2
+    with pytest.raises(TableError, match="unknown table format"):
+        flow_table([], "html")
+
+
+def test_egomotion_and_depth_tables():
+    text = egomotion_table([EgomotionRow("ours", {"outdoor_day1": (8.0, 0.009)}, arre_norm="angle")],
+                           include_published=True)
+    assert "| ours | 8.00 | 0.00900 |" in text
+    assert "| Zhu et al. 2019 (published) | 7.74 | 0.00867 |" in text
+    assert "| SFMLearner (published) | 16.27 | 0.00939 |" in text
+    assert "ours: angle" in text
+    row = DepthRow("ours", {"outdoor_day1": {10: 2.5, 20: 3.5, 30: 4.25}})
+    text = depth_table([row], include_published=True)
+    assert "| ours | 2.50 | 3.50 | 4.25 | - | - | - |" in text
+    assert "| Zhu et al. 2019 (published) | 2.72 | 3.84 | 4.40 | 3.13 | 4.02 | 4.89 | 2.19 |" in text
+
+
+def write(path, **data):
+    path.mkdir(parents=True, exist_ok=True)
+    (path / "metrics.json").write_text(json.dumps(data))
+
+
+def flow_entry(seq, dt, aee, out, proto="evflownet", method="cmax"):
+    return dict(method=method, sequence=seq, dt=dt, protocol={"name": proto},
+                sequence_metrics={"aee": aee, "outlier_pct": out, "n_windows": 10})
+
+
+def test_load_results_and_tables_from_dirs(tmp_path):
+    write(tmp_path / "a" / "if1_dt1", **flow_entry("indoor_flying1", 1, 0.6, 0.1))
+    write(tmp_path / "a" / "if1_dt4", **flow_entry("indoor_flying1", 4, 2.0, 22.0))
+    write(tmp_path / "b", **flow_entry("indoor_flying1", 1, 0.9, 1.0, method="net"),
+          egomotion={"arpe_deg": 9.0, "arre_rad": 0.01, "arre_norm": "frobenius"},
+          depth={"10": 2.0, "20": 3.0, "30": 4.0})
+    res = load_results([tmp_path / "a", tmp_path / "b"])
+    assert [r.method for r in res.flow] == ["cmax", "net"]
+    assert res.flow[0].results == {("indoor_flying1", 1): (0.6, 0.1), ("indoor_flying1", 4): (2.0, 22.0)}
+    assert res.egomotion[0].results == {"indoor_flying1": (9.0, 0.01)}
+    assert res.depth[0].results == {"indoor_flying1": {10: 2.0, 20: 3.0, 30: 4.0}}
+    text = tables_from_dirs([tmp_path / "a", tmp_path / "b"], "markdown", include_published=True)
+    assert "| dt = 1 frame | cmax | - | - | 0.60 | 0.1 |" in text
+    assert "| dt = 1 frame | net | - | - | 0.90 | 1.0 |" in text
+    assert "ARPE (deg)" in text and "10 m" in text
+
+
+def test_load_results_errors(tmp_path):
+    write(tmp_path / "a", **flow_entry("indoor_flying1", 1, 0.6, 0.1))
+    write(tmp_path / "b", **flow_entry("indoor_flying1", 1, 0.7, 0.1))
+    with pytest.raises(TableError, match="already given by"):
+        load_results([tmp_path / "a", tmp_path / "b"])
+    write(tmp_path / "c", **flow_entry("indoor_flying2", 1, 0.7, 0.1, proto="standard"))
+    with pytest.raises(TableError, match="mixes protocols"):
+        load_results([tmp_path / "a", tmp_path / "c"])
+    write(tmp_path / "d", **flow_entry("indoor_flying2", 1, 0.7, 0.1, proto="standard", method="other"))
+    with pytest.raises(TableError, match="different protocols"):
+        load_results([tmp_path / "a", tmp_path / "d"])
+    assert len(load_results([tmp_path / "a", tmp_path / "d"], allow_mixed_protocols=True).flow) == 2
+    (tmp_path / "e").mkdir()
+    with pytest.raises(TableError, match="no metrics.json"):
+        load_results([tmp_path / "e"])
+    write(tmp_path / "f", method="x", sequence="s", dt=1, sequence_metrics={"aee": 1.0})
+    with pytest.raises(TableError, match="sequence_metrics/outlier_pct"):
+        load_results([tmp_path / "f"])
+    (tmp_path / "g").mkdir()
+    (tmp_path / "g" / "metrics.json").write_text("{not json")
+    with pytest.raises(TableError, match="cannot read"):
+        load_results([tmp_path / "g"])
+    with pytest.raises(TableError, match="not a folder"):
+        load_results([tmp_path / "missing"])
+
+
+def test_write_text_atomic(tmp_path):
+    path = write_text_atomic(tmp_path / "sub" / "t.md", "hello\n")
+    assert path.read_text() == "hello\n"
+    write_text_atomic(path, "again\n")
+    assert path.read_text() == "again\n" and [p.name for p in path.parent.iterdir()] == ["t.md"]

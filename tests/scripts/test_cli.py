@@ -1,0 +1,240 @@
+"""``cmax`` command line: help, ``cmax solve`` end to end on .npz and MVSEC input, resume, bad input."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from cmax.result_file import REQUIRED_KEYS, read_result
+from eval.mvsec import write_mvsec_data
+from scripts.cli import main
+
+H, W = 48, 64
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _moving_events(n: int = 3000, duration: float = 0.09, seed: int = 0):
+    """Integer-pixel events of a random texture translating at (150, 80) px/s."""
+    rng = np.random.default_rng(seed)
+    t = np.sort(rng.uniform(0.0, duration, n))
+    x0 = rng.integers(5, 30, n)
+    y0 = rng.integers(5, 25, n)
+    x = np.rint(x0 + 150.0 * t).astype(np.int64)
+    y = np.rint(y0 + 80.0 * t).astype(np.int64)
+    return x, y, t, rng.integers(0, 2, n)
+
+
+def _npz(tmp_path, sensor_size=True, name="ev.npz"):
+    x, y, t, p = _moving_events()
+    extra = {"sensor_size": np.array([H, W])} if sensor_size else {}
+    path = tmp_path / name
+    np.savez(
+        path,
+        t=(t * 1e6).astype(np.int64),
+        x=x.astype(np.uint16),
+        y=y.astype(np.uint16),
+        p=p.astype(bool),
+        **extra,
+    )
+    return path
+
+
+def _mvsec(tmp_path, frames: int = 5, name="seq_data.hdf5"):
+    x, y, t, p = _moving_events()
+    t = t + 1.5e9
+    ev = np.stack([x, y, t, np.where(p > 0, 1.0, -1.0)], axis=1)
+    ts = np.linspace(t[0], t[-1], frames)
+    img = np.zeros((frames, H, W), np.uint8)
+    return write_mvsec_data(
+        tmp_path / name, {"left": {"events": ev, "image_raw": img, "image_raw_ts": ts}}
+    ), ts
+
+
+def _run(capsys, *argv):
+    rc = main(["solve", *map(str, argv), "--no-progress"])
+    captured = capsys.readouterr()
+    return rc, captured.out, captured.err
+
+
+def _check_result_file(path, k):
+    with h5py.File(path, "r") as f:
+        for key in REQUIRED_KEYS:
+            assert key in f, key
+        assert f["flow_px_per_s"].shape == (k, 2, H, W) and f["flow_px_per_s"].dtype == np.float32
+        for key in (
+            "t0_s",
+            "t1_s",
+            "loss_before",
+            "loss_after",
+            "seconds",
+            "status",
+            "iterations",
+            "num_events",
+        ):
+            assert f[key].shape == (k,), key
+    return read_result(path)
+
+
+def test_help_lists_solve(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["--help"])
+    assert exc.value.code == 0
+    out = capsys.readouterr().out
+    assert "solve" in out and "COMMAND" in out
+    assert main([]) == 2  # no command: help on stderr, status 2
+    with pytest.raises(SystemExit):
+        main(["solve", "--help"])
+    out = capsys.readouterr().out
+    for flag in (
+        "--out",
+        "--dt",
+        "--camera",
+        "--window-ms",
+        "--window-events",
+        "--jobs",
+        "--resume",
+        "--overwrite",
+        "--patch-size",
+        "--sensor-size",
+        "--no-progress",
+        "--figure",
+    ):
+        assert flag in out
+
+
+def test_module_entry_point():
+    done = subprocess.run(
+        [sys.executable, "-m", "scripts.cli", "--help"], cwd=ROOT, capture_output=True, text=True, timeout=120
+    )
+    assert done.returncode == 0 and "solve" in done.stdout
+
+
+def test_solve_npz_by_time_with_figure(tmp_path, capsys):
+    npz = _npz(tmp_path)
+    out, fig = tmp_path / "r.h5", tmp_path / "fig.png"
+    rc, stdout, err = _run(capsys, npz, "--out", out, "--window-ms", 30, "--figure", fig)
+    assert rc == 0, err
+    r = _check_result_file(out, 3)
+    t0 = np.load(npz)["t"][0] * 1e-6
+    np.testing.assert_allclose(r.t0_s, t0 + np.array([0.0, 0.03, 0.06]), rtol=0, atol=1e-9)
+    assert r.num_events.sum() == 3000 and r.status == ("ok",) * 3
+    assert r.attrs["method"] == "patch_flow" and r.attrs["windowing"] == "time" and r.attrs["window_ms"] == 30
+    assert r.attrs["solver"]["patch_size"] == 16 and r.attrs["source_file"] == str(npz.resolve())
+    assert "3 windows" in stdout and "ok 3, flagged 0" in stdout and "mean loss reduction" in stdout
+    assert fig.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # again: refused, then resumed without solving anything
+    rc, _, err = _run(capsys, npz, "--out", out, "--window-ms", 30)
+    assert rc == 2 and "exists; use resume" in err
+    rc, stdout, _ = _run(capsys, npz, "--out", out, "--window-ms", 30, "--resume")
+    assert rc == 0 and "(0 solved now, 3 reused)" in stdout
+
+
+def test_solve_npz_by_count_infers_sensor_size(tmp_path, capsys):
+    npz = _npz(tmp_path, sensor_size=False)
+    out = tmp_path / "r.h5"
+    rc, stdout, err = _run(capsys, npz, "--out", out, "--window-events", 1000, "--patch-size", 8, "--jobs", 2)
+    assert rc == 0, err
+    assert "inferred from the largest coordinates" in err
+    x, y, _, _ = _moving_events()
+    r = read_result(out)
+    assert r.sensor_size == (y.max() + 1, x.max() + 1)
+    assert r.num_events.tolist() == [1000, 1000, 1000] and r.attrs["window_events"] == 1000
+    assert r.attrs["solver"]["patch_size"] == 8
+
+
+def test_solve_mvsec_frames(tmp_path, capsys):
+    path, ts = _mvsec(tmp_path)
+    out = tmp_path / "r.h5"
+    rc, _, err = _run(capsys, path, "--out", out)
+    assert rc == 0, err
+    r = _check_result_file(out, 4)
+    np.testing.assert_array_equal(r.t0_s, ts[:4])
+    np.testing.assert_array_equal(r.t1_s, ts[1:])
+    assert r.attrs["input_format"] == "mvsec" and r.attrs["dt_frames"] == 1 and r.attrs["camera"] == "left"
+    # the last event sits exactly on the last frame time: outside the half-open windows
+    assert r.num_events.sum() == 3000 - 1
+    # two worker processes reading the file themselves give the same result
+    rc, _, err = _run(capsys, path, "--out", tmp_path / "r2.h5", "--jobs", 2)
+    assert rc == 0, err
+    r2 = read_result(tmp_path / "r2.h5")
+    np.testing.assert_array_equal(r2.flow_px_per_s, r.flow_px_per_s)
+    np.testing.assert_array_equal(r2.loss_after, r.loss_after)
+    assert r2.status == r.status
+    rc, _, err = _run(capsys, path, "--out", tmp_path / "r4.h5", "--dt", 4)
+    assert rc == 0, err
+    r4 = _check_result_file(tmp_path / "r4.h5", 1)
+    assert (r4.t0_s[0], r4.t1_s[0]) == (ts[0], ts[4]) and r4.attrs["dt_frames"] == 4
+
+
+def _truncated(tmp_path):
+    path, _ = _mvsec(tmp_path, name="full_data.hdf5")
+    cut = tmp_path / "cut_data.hdf5"
+    blob = path.read_bytes()
+    cut.write_bytes(blob[: len(blob) // 2])
+    return cut
+
+
+def _no_frames(tmp_path):
+    path, _ = _mvsec(tmp_path, name="noframes_data.hdf5")
+    with h5py.File(path, "a") as f:
+        del f["davis/left/image_raw"]  # frame times stay; the sensor size must come from --sensor-size
+    return path
+
+
+def _missing_key(tmp_path):
+    path, _ = _mvsec(tmp_path, name="nokey_data.hdf5")
+    with h5py.File(path, "a") as f:
+        del f["davis/left/image_raw_event_inds"]
+    return path
+
+
+@pytest.mark.parametrize(
+    ("make", "extra", "message"),
+    [
+        (lambda p: p / "events.txt", [], "EVENTS must be an MVSEC"),
+        (lambda p: _npz(p), ["--window-ms", "0"], "--window-ms must be a positive number"),
+        (lambda p: _npz(p), ["--window-ms", "-5"], "--window-ms must be a positive number"),
+        (lambda p: _npz(p), ["--window-ms", "nan"], "--window-ms must be a positive number"),
+        (lambda p: _npz(p), ["--window-events", "0"], "--window-events must be >= 1"),
+        (lambda p: _npz(p), ["--jobs", "0"], "--jobs must be >= 1"),
+        (lambda p: _npz(p), ["--dt", "4"], "--dt applies to MVSEC"),
+        (lambda p: _npz(p, sensor_size=False), ["--sensor-size", "20", "20"], "outside the sensor 20x20"),
+        (lambda p: _npz(p), ["--resume", "--overwrite"], "exclude each other"),
+        (lambda p: p / "missing_data.hdf5", [], "missing_data.hdf5: no such file"),
+        (lambda p: p / "missing.npz", [], "missing.npz: no such file"),
+        (_truncated, [], "cut_data.hdf5: cannot open as HDF5"),
+        (_missing_key, [], "davis/left/image_raw_event_inds: missing key"),
+        (lambda p: _mvsec(p)[0], ["--sensor-size", "260", "346"], "does not match the file's frames, 48x64"),
+        (lambda p: _mvsec(p)[0], ["--camera", "right"], "camera 'right' absent"),
+        (_no_frames, ["--sensor-size", "20", "20"], "davis/left/events: rows [0, "),
+        (lambda p: _mvsec(p)[0], ["--window-ms", "10"], "is split at its grayscale frames"),
+    ],
+)
+def test_bad_input_one_line_status_2(tmp_path, capsys, make, extra, message):
+    src = make(tmp_path)
+    rc, stdout, err = _run(capsys, src, "--out", tmp_path / "out.h5", *extra)
+    assert rc == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("cmax: error: "), err
+    assert message in lines[0]
+    assert "Traceback" not in err and not (tmp_path / "out.h5").exists()
+
+
+def test_smoke_real_davis346_sample(tmp_path, capsys):
+    """Real DAVIS 346 events (first 3000, about 90 ms) through the whole command."""
+    with np.load(ROOT / "tests" / "data" / "davis346_sample.npz") as d:
+        sliced = {k: d[k][:3000] for k in "txyp"}
+    npz = tmp_path / "davis_slice.npz"
+    np.savez(npz, sensor_size=np.array([260, 346]), **sliced)
+    out = tmp_path / "r.h5"
+    rc, stdout, err = _run(capsys, npz, "--out", out, "--window-ms", 30)
+    assert rc == 0, err
+    r = read_result(out)
+    assert r.sensor_size == (260, 346) and r.num_events.sum() == 3000
+    assert all(s in ("ok", "too_few_events") for s in r.status) and "ok" in r.status
+    assert np.all(np.isfinite(r.flow_px_per_s))
