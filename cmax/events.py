@@ -209,13 +209,13 @@ def from_arrays(x, y, t, p, sensor_size: tuple[int, int] | None = None, *,
         sensor_size: (height, width), checked against the coordinates when given.
     """
     arrays = [np.asarray(a) for a in (x, y, t, p)]
-    for name, arr in zip("xytp", arrays):
+    for name, arr in zip("xytp", arrays, strict=True):
         if arr.ndim != 1:
             raise EventsError(f"field {name!r} must be 1-D, got shape {arr.shape}")
     lengths = {len(a) for a in arrays}
     if len(lengths) != 1:
         raise EventsError(f"fields have different lengths: {[len(a) for a in arrays]}")
-    for name, arr in zip("xy", arrays[:2]):
+    for name, arr in zip("xy", arrays[:2], strict=True):
         if arr.dtype == np.bool_ or not np.issubdtype(arr.dtype, np.number):
             raise EventsError(f"field {name!r} has a non-numeric dtype {arr.dtype}")
     xs = arrays[0].astype(np.float32)

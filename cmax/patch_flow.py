@@ -36,13 +36,24 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 from scipy.optimize import minimize
+from threadpoolctl import ThreadpoolController
 
 from .events import Events
-from .loss_kernels import TimestampLoss, sample, timestamp_images, warp
+from .loss_kernels import TimestampLoss
 from .patch_model import MODELS, PatchGrid, PatchSampler
+from .patch_scores import patch_scores
 from .smoothness import charbonnier_smoothness
 
 __all__ = ["FlowResult", "PatchFlowConfig", "PatchFlowSolver", "solve_patch_flow"]
+
+_CONTROLLER: ThreadpoolController | None = None
+
+
+def _blas_controller() -> ThreadpoolController:
+    global _CONTROLLER
+    if _CONTROLLER is None:  # created after numpy/scipy are loaded, so it sees their BLAS
+        _CONTROLLER = ThreadpoolController()
+    return _CONTROLLER
 
 
 @dataclass(frozen=True)
@@ -58,13 +69,18 @@ class PatchFlowConfig:
     eps: offset of the average-timestamp denominator, in units of one event's weight.
     canvas_margin_px: padding of the splatting canvas around the sensor (full-resolution pixels).
     dither: amplitude in pixels of a fixed sub-pixel dither of the coordinates (0: off); dither_seed.
-    max_iter: L-BFGS iterations per level; ftol: its relative tolerance on the loss.
+    max_iter: L-BFGS iterations of each level; ftol: its relative tolerance on the loss.
     min_events: windows with fewer events are flagged ``too_few_events``.
+    min_events_per_patch: finer grids are solved only while their patches hold, on average over the
+        patches with events, at least this many events (sparse windows keep a coarser field).
+    min_improvement: a solution that lowers the loss by less than this fraction of its zero-flow value
+        is replaced by zero flow (no motion explains the events as well).
     search_range_px, search_steps: constant flows on a ``search_steps`` x ``search_steps`` grid
         within +-``search_range_px`` pixels per window are scored on the first patch grid; the best
         over the image starts the global flow, and each patch with at least ``search_min_events``
         events starts from its own best if that scores ``search_min_gain`` (relative) better than the
         global flow (``search_steps`` < 2 disables the search).
+    search_max_events: events scored by the search (deterministic stride subsample of the level's).
     search_levels: further levels (indices into the levels; 1 is the first patch grid, always
         searched) whose patches may switch to a searched flow: small objects show only on finer grids.
     propagation_rounds: on every finer grid, rounds in which a patch may take a neighbour's flow
@@ -83,11 +99,14 @@ class PatchFlowConfig:
     canvas_margin_px: int = 48
     dither: float = 1.0
     dither_seed: int = 0
-    max_iter: int = 25
+    max_iter: tuple[int, ...] = (25, 25, 20, 15)
     ftol: float = 1e-6
     min_events: int = 100
+    min_improvement: float = 0.05
+    min_events_per_patch: float = 20.0
     search_range_px: float = 24.0
     search_steps: int = 9
+    search_max_events: int = 8000
     search_min_events: int = 100
     search_min_gain: float = 0.02
     search_levels: tuple[int, ...] = (2,)
@@ -105,7 +124,9 @@ class PatchFlowConfig:
             raise ValueError("level and search scales must be in (0, 1]")
         if len(self.tau_refs) < 1:
             raise ValueError("at least one reference time is needed")
-        if min(self.max_events_coarse, self.max_iter) < 1 or self.search_range_px < 0:
+        if len(self.max_iter) != len(self.level_scales):
+            raise ValueError(f"max_iter needs one entry per level ({len(self.level_scales)}), got {self.max_iter}")
+        if min((self.max_events_coarse,) + self.max_iter) < 1 or self.search_range_px < 0:
             raise ValueError("max_events_coarse and max_iter must be >= 1, search_range_px >= 0")
         if not (self.eps >= 0 and self.smooth_weight >= 0 and self.smooth_eps > 0 and self.dither >= 0):
             raise ValueError("eps, smooth_weight and dither must be >= 0 and smooth_eps > 0")
@@ -158,6 +179,7 @@ class _Level:
     tau: np.ndarray
     pol: np.ndarray
     sampler: PatchSampler
+    index: int = 0
     z: float = 1.0
 
     def time_loss(self, u: np.ndarray, v: np.ndarray, grad: bool = True):
@@ -225,26 +247,17 @@ class PatchFlowSolver:
     def _minimize(self, level: _Level, start: np.ndarray, counter: list):
         c = self.config
         res = minimize(self._objective(level, counter), start.ravel(), jac=True, method="L-BFGS-B",
-                       options={"maxiter": c.max_iter, "ftol": c.ftol, "gtol": 1e-10, "maxcor": 10})
+                       options={"maxiter": c.max_iter[level.index], "ftol": c.ftol, "gtol": 1e-10,
+                                "maxcor": 10})
         return res.x.reshape((2,) + level.grid.grid_shape), float(res.fun), int(res.nit)
 
     def _patch_scores(self, level: _Level, u: np.ndarray, v: np.ndarray, owner: np.ndarray) -> np.ndarray:
-        """Per-patch score of per-event flows ``u, v`` (full-res px per window) on ``level``.
-
-        The events are warped to the middle of the window; each cell's squared average timestamp is
-        shared among the events that landed in it, in proportion to their weights (an event's share
-        is the bilinear sample of ``T^2 / S1`` at its warped position), and a patch's score is the sum
-        of its events' shares. Scoring by where the events *come from*, not where they land, means a
-        flow cannot improve a patch's score by pushing its events into a neighbour's area.
-        """
+        """Per-patch scores (K, num_patches) of K fields of per-event flows ``u, v`` (K, N), in
+        full-resolution px per window, on ``level`` (see :mod:`cmax.patch_scores`)."""
         s = level.scale
-        us, vs = u * s, v * s
-        s1, t_img = timestamp_images(level.x, level.y, level.tau, level.pol, us, vs, 0.5,
-                                     (level.loss.height, level.loss.width), self.config.eps)
-        share = np.divide(t_img ** 2, s1, out=np.zeros_like(s1), where=s1 > 0)
-        xw, yw = warp(level.x, level.y, level.tau, us, vs, 0.5)
         gh, gw = level.grid.grid_shape
-        return np.bincount(owner, sample(share, xw, yw, level.pol), gh * gw)
+        return patch_scores(level.x, level.y, level.tau, level.pol, np.atleast_2d(u) * s, np.atleast_2d(v) * s,
+                            owner, gh * gw, (level.loss.height, level.loss.width), self.config.eps)
 
     @staticmethod
     def _owner(level: _Level) -> np.ndarray:
@@ -271,7 +284,9 @@ class PatchFlowSolver:
                 edge[axis] = 0 if shift == 1 else -1
                 q[tuple(edge)] = p[tuple(edge)]  # no wrap-around: border patches keep their own flow
                 fields.append(q)
-            scores = np.stack([self._patch_scores(level, *level.sampler.flow(f), owner) for f in fields])
+            flows = [level.sampler.flow(f) for f in fields]
+            scores = self._patch_scores(level, np.stack([f[0] for f in flows]), np.stack([f[1] for f in flows]),
+                                        owner)
             counter[0] += len(fields)
             best = np.argmin(scores, axis=0)
             gain = scores[best, np.arange(gh * gw)] < scores[0] * (1.0 - c.search_min_gain)
@@ -291,9 +306,11 @@ class PatchFlowSolver:
         if flows is None:
             offsets = np.linspace(-c.search_range_px, c.search_range_px, c.search_steps)
             flows = np.array([(du, dv) for dv in offsets for du in offsets])
-        owner = self._owner(level)
-        ones = np.ones(level.x.shape[0])
-        scores = np.stack([self._patch_scores(level, ones * du, ones * dv, owner) for du, dv in flows])
+        stride = max(1, int(np.ceil(level.x.shape[0] / c.search_max_events)))
+        sub = _Level(level.grid, level.scale, level.loss, level.x[::stride], level.y[::stride],
+                     level.tau[::stride], level.pol[::stride], level.sampler)
+        ones = np.ones(sub.x.shape[0])
+        scores = self._patch_scores(sub, flows[:, :1] * ones, flows[:, 1:] * ones, self._owner(level)[::stride])
         counter[0] += flows.shape[0]
         return flows, scores
 
@@ -304,7 +321,7 @@ class PatchFlowSolver:
         c = self.config
         gh, gw = level.grid.grid_shape
         owner = self._owner(level)
-        current = self._patch_scores(level, *level.sampler.flow(params), owner)
+        current = self._patch_scores(level, *level.sampler.flow(params), owner)[0]
         counter[0] += 1
         best = np.argmin(scores, axis=0)
         enough = np.bincount(owner, minlength=gh * gw) >= c.search_min_events
@@ -337,7 +354,15 @@ class PatchFlowSolver:
         return params, it + it0
 
     def solve(self, events: Events, t0_s: float, t1_s: float) -> FlowResult:
-        """Solve one window ``[t0_s, t1_s)`` of ``events`` (already sliced to the window)."""
+        """Solve one window ``[t0_s, t1_s)`` of ``events`` (already sliced to the window).
+
+        BLAS is held to one thread meanwhile: L-BFGS-B's small dense products gain nothing from
+        threads, and on a busy machine OpenBLAS's spinning threads made them 100x slower.
+        """
+        with _blas_controller().limit(limits=1, user_api="blas"):
+            return self._solve(events, t0_s, t1_s)
+
+    def _solve(self, events: Events, t0_s: float, t1_s: float) -> FlowResult:
         start = time.perf_counter()
         c = self.config
         h, w = self.shape
@@ -371,15 +396,20 @@ class PatchFlowSolver:
         grids = [PatchGrid(self.shape, sizes[0], "constant")]
         grids += [PatchGrid(self.shape, s, c.model) for s in sizes[1:]]
         levels = [self._make_level(g, s, x, y, tau, pol, c.max_events_coarse if s < 1 else None)
-                  for g, s in zip(grids, c.level_scales)]
+                  for g, s in zip(grids, c.level_scales, strict=True)]
+        for i, level in enumerate(levels):
+            level.index = i
         full = levels[-1]
         zeros = np.zeros(full.x.shape[0])
         loss_before = float(full.time_loss(zeros, zeros, grad=False))
 
         counter = [0]
         params, iterations = self._start(levels, counter)
+        solved = levels[1].grid if len(levels) > 1 else levels[0].grid
         for k in range(1, len(levels)):
             level = levels[k]
+            if k > 1 and _events_per_patch(level.grid, events) < c.min_events_per_patch:
+                break  # too few events to tell finer patches apart: keep the coarser field
             if k > 1:
                 params = level.grid.resample_from(levels[k - 1].grid, params)
                 if k in c.search_levels and c.search_steps >= 2:
@@ -388,13 +418,27 @@ class PatchFlowSolver:
                     params = self._propagate(level, params, counter)
             params, _, it = self._minimize(level, params, counter)
             iterations += it
+            solved = level.grid
+        if solved is not final_grid and solved.grid_shape != final_grid.grid_shape:
+            params = final_grid.resample_from(solved, params)
 
         u, v = full.sampler.flow(params)
         loss_after = float(full.time_loss(u, v, grad=False))
+        if not loss_after < loss_before * (1.0 - c.min_improvement):
+            # the motion does not explain the events better than no motion: report no motion
+            params = np.zeros_like(params)
+            loss_after = loss_before
         dense = final_grid.dense(params) / duration
         return FlowResult(float(t0_s), float(t1_s), dense.astype(np.float32),
                           (params / duration).astype(np.float32), loss_before, loss_after, iterations,
                           counter[0], time.perf_counter() - start, "ok", n)
+
+
+def _events_per_patch(grid: PatchGrid, events: Events) -> float:
+    """Mean number of events in the patches of ``grid`` that hold any."""
+    idx = grid.sampler(events.x, events.y).idx[:, 0]
+    counts = np.bincount(idx)
+    return float(counts.sum() / max(1, np.count_nonzero(counts)))
 
 
 def solve_patch_flow(events: Events, t0_s: float, t1_s: float, sensor_size: tuple[int, int],

@@ -25,6 +25,7 @@ __all__ = [
     "StereoRig",
     "exp_so3",
     "invert_pose",
+    "log_so3",
     "make_pose",
     "project_points",
     "flow_from_depth",
@@ -120,6 +121,17 @@ def exp_so3(w) -> np.ndarray:
     if th < 1e-12:
         return np.eye(3) + Wx
     return np.eye(3) + np.sin(th) / th * Wx + (1.0 - np.cos(th)) / th**2 * (Wx @ Wx)
+
+
+def log_so3(R) -> np.ndarray:
+    """Rotation vector (3,) of a rotation matrix (inverse of :func:`exp_so3`, angle in [0, pi))."""
+    R = np.asarray(R, dtype=np.float64)
+    c = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
+    th = float(np.arccos(c))
+    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / 2.0
+    if th < 1e-8:
+        return v
+    return th / np.sin(th) * v
 
 
 def make_pose(R, c) -> np.ndarray:

@@ -14,15 +14,19 @@ Timeline (relative time ``t`` in seconds, absolute = ``t_start_s + t``):
   per sub-step. Noise is added per chunk; events are sorted by time (stable) and times are rounded
   to ``time_resolution_s``.
 * Frames (``image_raw``) at ``frame_rate_hz`` from t = 0: ``uint8(round(255 exp(L)))``.
+* IMU at ``imu_rate_hz`` (left camera frame, ideal: no noise or bias), written to ``davis/left/imu``.
 * GT at ``gt_rate_hz`` from t = 0 (left camera): depth (NaN where no surface), pose ``T_world_cam``
   (odometry = pose: the simulator's odometry is exact), and ``flow_dist[i]`` = exact displacement of
   the point seen at each pixel at ``ts[i]`` projected with the pose at ``ts[i+1]`` (the last one uses
   the pose one GT period later).
 
-The cameras are already rectified (no distortion): the calibration folder holds identity
-rectification maps (``map_x[y, x] = x``), and a camchain with zero equidistant distortion, identity
-rectification matrices and the projection ``P = [f 0 cx -f b*; 0 f cy 0; 0 0 1 0]`` (b* = baseline on
-the right camera).
+The cameras are already rectified (no distortion): events are generated directly on the rectified
+pixel grid, the calibration folder holds identity rectification maps (``map_x[y, x] = x``), and a
+camchain with intrinsics ``(f, f, cx, cy)``, identity rectification matrices, the projection
+``P = [f 0 cx -f b*; 0 f cy 0; 0 0 1 0]`` (b* = baseline, right camera only), ``T_cn_cnm1`` = a shift
+of -b along x, and equidistant coefficients fitted so that the equidistant model is a pinhole to
+< 0.01 px (:func:`pinhole_as_equidistant`; Kalibr's equidistant model with zero coefficients would be a
+fisheye), so both the maps and the camchain map raw to rectified as the identity.
 """
 
 from __future__ import annotations
@@ -56,6 +60,7 @@ __all__ = [
     "SimResult",
     "build_scene",
     "list_scenes",
+    "pinhole_as_equidistant",
     "run_simulation",
     "simulate",
     "write_result",
@@ -81,9 +86,9 @@ class SimConfig:
     and ``hot_pixel_rate_hz``, ``time_resolution_s`` (event time rounding; 0 = none).
     Rendering: ``max_px_per_step``, ``max_log_per_step`` (None = contrast threshold), ``chunk_s``,
     ``max_steps_per_chunk``.
-    Outputs: ``frame_rate_hz``, ``gt_rate_hz``, ``t_start_s`` (absolute time of t = 0),
-    ``right_frames`` (write right grayscale frames), ``flow_frame0_quirk`` (copy GT flow frame 1 into
-    frame 0, as MVSEC's files do).
+    Outputs: ``frame_rate_hz``, ``gt_rate_hz``, ``imu_rate_hz`` (0 = no IMU), ``t_start_s`` (absolute
+    time of t = 0), ``right_frames`` (write right grayscale frames), ``flow_frame0_quirk`` (copy GT
+    flow frame 1 into frame 0, as MVSEC's files do).
     Flashing: ``flash_hz``, ``flash_amp_log`` (lamp log-intensity amplitude), ``flash_global_amp_log``
     (amplitude added to every pixel), ``num_lamps``.
     ``progress``: show a tqdm progress bar.
@@ -106,6 +111,7 @@ class SimConfig:
     max_steps_per_chunk: int = 64
     frame_rate_hz: float = 32.0
     gt_rate_hz: float = 20.0
+    imu_rate_hz: float = 1000.0
     t_start_s: float = 1000.0
     right_frames: bool = True
     flow_frame0_quirk: bool = False
@@ -122,7 +128,7 @@ class SimConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
                 raise ValueError(f"SimConfig.{name} must be a finite number > 0, got {v!r}")
-        nonneg = ["threshold_sigma", "refractory_s", "noise_rate_hz", "hot_pixel_fraction",
+        nonneg = ["imu_rate_hz", "threshold_sigma", "refractory_s", "noise_rate_hz", "hot_pixel_fraction",
                   "hot_pixel_rate_hz", "time_resolution_s", "flash_amp_log", "flash_global_amp_log"]
         for name in nonneg:
             v = getattr(self, name)
@@ -158,6 +164,8 @@ class SimResult:
         frames, frame_ts: {"left": (M, H, W) uint8, ...} and (M,) float64.
         gt_ts: (F,) float64. depth: (F, H, W) float32 metres (NaN = none). pose: (F, 4, 4) T_world_cam.
         flow_dist: (F, 2, H, W) float64 pixels.
+        imu, imu_ts: (K, 6) ideal ``[ax, ay, az, wx, wy, wz]`` in the left camera frame (m/s^2, rad/s;
+            see :meth:`~.trajectories.Trajectory.imu`) and (K,) times, or None.
         scene, trajectory, config, rig: what produced it. render_steps: number of render steps.
     """
 
@@ -174,6 +182,8 @@ class SimResult:
     rig: StereoRig
     render_steps: int = 0
     info: dict = field(default_factory=dict)
+    imu: np.ndarray | None = None
+    imu_ts: np.ndarray | None = None
 
 
 def list_scenes() -> list[str]:
@@ -393,9 +403,30 @@ def run_simulation(scene: str, duration_s: float = 4.0, seed: int = 0,
     if config.flow_frame0_quirk and n_gt > 1:
         flow[0] = flow[1]
 
+    imu = imu_ts = None
+    if config.imu_rate_hz > 0:
+        imu_t = np.arange(int(np.floor(duration_s * config.imu_rate_hz + 1e-9)) + 1) / config.imu_rate_hz
+        imu, imu_ts = traj.imu(imu_t), t_start + imu_t
+
     return SimResult(events, frames, t_start + frame_t, t_start + gt_t[:n_gt], depth, gt_pose[:n_gt], flow,
                      sc, traj, config, rig, steps_total,
-                     {"scene": scene, "seed": int(seed), "duration_s": duration_s})
+                     {"scene": scene, "seed": int(seed), "duration_s": duration_s}, imu, imu_ts)
+
+
+def pinhole_as_equidistant(camera: PinholeCamera) -> np.ndarray:
+    """Equidistant coefficients k1..k4 that make Kalibr's equidistant model a pinhole (no distortion).
+
+    The equidistant model maps a ray at angle theta to the normalised radius
+    ``theta (1 + k1 theta^2 + k2 theta^4 + k3 theta^6 + k4 theta^8)``; a pinhole needs ``tan(theta)``.
+    The coefficients are the least-squares fit over the angles the sensor sees (+5 %); the largest
+    residual is below 0.01 px on MVSEC's geometry (checked by the tests through
+    :func:`eval.calibration.raw_to_rectified`). Zero coefficients would describe a fisheye lens.
+    """
+    r = np.hypot(max(camera.cx, camera.width - 1 - camera.cx), max(camera.cy, camera.height - 1 - camera.cy))
+    th = np.linspace(0.0, 1.05 * np.arctan(r / camera.f), 2000)
+    A = np.stack([th**3, th**5, th**7, th**9], axis=1)
+    k, *_ = np.linalg.lstsq(A, np.tan(th) - th, rcond=None)
+    return k
 
 
 def _calibration(rig: StereoRig):
@@ -407,7 +438,7 @@ def _calibration(rig: StereoRig):
     P_right[0, 3] = -cam.f * rig.baseline_m
     T_rl = invert_pose(rig.T_left_right)  # left-camera coordinates -> right-camera coordinates
     common = dict(intrinsics=(cam.f, cam.f, cam.cx, cam.cy), distortion_model="equidistant",
-                  distortion_coeffs=np.zeros(4), resolution=(cam.width, cam.height),
+                  distortion_coeffs=pinhole_as_equidistant(cam), resolution=(cam.width, cam.height),
                   rectification_matrix=np.eye(3))
     left = CameraCalibration(projection_matrix=P_left, **common)
     right = CameraCalibration(projection_matrix=P_right, T_cn_cnm1=T_rl, **common)
@@ -427,7 +458,8 @@ def write_result(result: SimResult, out_dir, name: str) -> dict:
         cams[side] = {"events": result.events[side], "image_raw_ts": result.frame_ts}
         if side in result.frames:
             cams[side]["image_raw"] = result.frames[side]
-    data_path = write_mvsec_data(out / f"{name}_data.hdf5", cams)
+    imu = None if result.imu is None else {"left": (result.imu, result.imu_ts)}
+    data_path = write_mvsec_data(out / f"{name}_data.hdf5", cams, imu=imu)
     gt_path = write_mvsec_gt(out / f"{name}_gt.hdf5", depth_image_rect=result.depth,
                              depth_image_rect_ts=result.gt_ts, pose=result.pose, pose_ts=result.gt_ts,
                              flow_dist=result.flow_dist, flow_dist_ts=result.gt_ts,

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .camera import exp_so3, make_pose
+from .camera import exp_so3, log_so3, make_pose
 
 __all__ = [
     "R_BASE",
@@ -36,6 +36,22 @@ class Trajectory:
     def poses(self, t_s) -> np.ndarray:
         """(T, 4, 4) poses at the times (T,)."""
         return np.stack([self.pose(float(t)) for t in np.asarray(t_s, dtype=np.float64).ravel()])
+
+    def imu(self, t_s, gravity_mps2: float = 9.81, h: float = 1e-3) -> np.ndarray:
+        """(T, 6) ideal IMU readings in the camera frame at the times (T,): ``[ax, ay, az, wx, wy, wz]``.
+
+        ``a = R^T (c'' - g)`` (specific force, m/s^2; world gravity ``g = (0, 0, -gravity_mps2)``) and
+        ``w = vee(log(R(t - h)^T R(t + h))) / (2 h)`` (rad/s), by central differences of the analytic
+        trajectory. The IMU is placed at the left camera's centre with the camera's axes.
+        """
+        out = []
+        g = np.array([0.0, 0.0, -float(gravity_mps2)])
+        for t in np.asarray(t_s, dtype=np.float64).ravel():
+            Tm, T0, Tp = self.pose(t - h), self.pose(t), self.pose(t + h)
+            acc = (Tp[:3, 3] - 2.0 * T0[:3, 3] + Tm[:3, 3]) / h**2
+            w = log_so3(Tm[:3, :3].T @ Tp[:3, :3]) / (2.0 * h)
+            out.append(np.concatenate([T0[:3, :3].T @ (acc - g), w]))
+        return np.array(out).reshape(-1, 6)
 
 
 def _sines(rng: np.random.Generator, amp, fmin: float, fmax: float, k: int = 2):

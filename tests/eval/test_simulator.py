@@ -225,10 +225,16 @@ def _h5_contents(path):
 
 
 def test_write_and_read_back(tmp_path):
-    from eval.calibration import read_camchain, read_rectification_maps
+    from eval.calibration import raw_to_rectified, read_camchain, read_rectification_maps
     from eval.mvsec import MvsecData
     from eval.mvsec_gt import MvsecGT
+    from eval.simulator.simulate import _calibration
 
+    full = SimConfig().camera   # the fitted pinhole-as-equidistant coefficients at MVSEC's geometry
+    st_full = _calibration(StereoRig(full, 0.0999))
+    xx, yy = full.pixel_grid()
+    xr, yr = raw_to_rectified(st_full.left, xx.ravel(), yy.ravel())
+    assert np.abs(xr - xx.ravel()).max() < 0.01 and np.abs(yr - yy.ravel()).max() < 0.01
     cfg = SimConfig(camera_scale=0.2, progress=False)
     paths = simulate("outdoor_driving", tmp_path / "a", name="drv", duration_s=0.15, seed=2, config=cfg)
     mem = run_simulation("outdoor_driving", 0.15, seed=2, config=cfg)
@@ -238,6 +244,9 @@ def test_write_and_read_back(tmp_path):
             assert d.num_events == len(mem.events[side]) == paths["num_events"][side]
             assert np.array_equal(d.events_array(0, d.num_events), mem.events[side])
             assert np.array_equal(d.image_ts, mem.frame_ts)
+            if side == "left":
+                imu, imu_ts = d.imu()
+                assert np.array_equal(imu, mem.imu) and np.array_equal(imu_ts, mem.imu_ts)
             assert np.array_equal(d.image_event_inds,
                                   np.searchsorted(mem.events[side][:, 2], mem.frame_ts) - 1)
     with MvsecGT(paths["gt"]) as g:
@@ -253,6 +262,11 @@ def test_write_and_read_back(tmp_path):
     maps = read_rectification_maps(paths["calib_dir"], "drv")
     xx, yy = cam.pixel_grid()
     assert np.array_equal(maps.left_x, xx) and np.array_equal(maps.right_y, yy)
+    # the camchain is consistent with the identity maps: raw = rectified for this simulated camera
+    for side in (stereo.left, stereo.right):
+        xr, yr = raw_to_rectified(side, xx[::7, ::5].ravel(), yy[::7, ::5].ravel())
+        assert np.abs(xr - xx[::7, ::5].ravel()).max() < 0.01
+        assert np.abs(yr - yy[::7, ::5].ravel()).max() < 0.01
     # same seed, second folder: identical dataset contents
     paths2 = simulate("outdoor_driving", tmp_path / "b", name="drv", duration_s=0.15, seed=2, config=cfg)
     for key in ("data", "gt"):
@@ -300,3 +314,24 @@ def test_flicker_substeps_match_brute_force_rendering():
     ca = np.bincount((ea[:, 1] * W + ea[:, 0]).astype(int), minlength=H * W)
     cb = np.bincount((eb[:, 1] * W + eb[:, 0]).astype(int), minlength=H * W)
     assert np.mean(np.abs(ca - cb) <= 1) > 0.97
+
+
+def test_imu_matches_trajectory():
+    from eval.simulator.camera import log_so3
+
+    _, traj = build_scene("indoor_flying", 1.0, seed=4)
+    t = np.array([0.2, 0.5])
+    imu = traj.imu(t)
+    for ti, row in zip(t, imu, strict=True):
+        # gyro: integrate over a short interval and compare with the relative rotation of the poses
+        h = 1e-4
+        R0, R1 = traj.pose(ti)[:3, :3], traj.pose(ti + h)[:3, :3]
+        assert np.allclose(row[3:], log_so3(R0.T @ R1) / h, atol=2e-3)
+        # accelerometer: second difference of the centre, minus gravity, in the camera frame
+        c = [traj.pose(ti + d)[:3, 3] for d in (-1e-2, 0.0, 1e-2)]
+        acc = (c[0] - 2 * c[1] + c[2]) / 1e-4
+        assert np.allclose(row[:3], R0.T @ (acc - [0, 0, -9.81]), atol=2e-2)
+    # a camera at rest with the base orientation (looking along +x, y down) reads +g along -y
+    _, rot = build_scene("rotation", 1.0, seed=0)
+    r0 = rot.imu([0.0])[0]
+    assert np.allclose(r0[:3], [0.0, -9.81, 0.0], atol=1e-6)

@@ -1,0 +1,96 @@
+"""Per-patch scores of candidate flow fields (the solver's discrete search), in one numba call.
+
+For each candidate field k (per-event flows ``u[k], v[k]`` in canvas pixels per window), the events
+are warped to the middle of the window, ``x' = x + (0.5 - tau) u``, and splatted bilinearly into
+per-polarity images of weights ``S1`` and weighted timestamps ``St`` (the timestamp loss's images,
+see :mod:`cmax.loss_kernels`). Each cell's squared average timestamp ``T^2 = (St / (S1 + eps))^2`` is
+shared among the events that landed in it in proportion to their weights, and a patch's score is the
+sum of the shares of its own events (``owner``):
+
+    score[k, p] = sum_{i: owner_i = p} sum_q w_iq T_q^2 / S1_q.
+
+Summed over patches this is the timestamp loss at the middle reference (up to the ``eps`` in T).
+Scoring events by where they come from, not by where they land, means a field cannot improve a
+patch's score by pushing its events into a neighbour's area.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from .loss_kernels import _cell
+
+__all__ = ["patch_scores"]
+
+
+@njit(cache=True)
+def _scores_kernel(x, y, tau, pol, u, v, owner, num_patches, height, width, eps):
+    k_fields, n = u.shape
+    hw = height * width
+    ws = np.zeros(4 * hw)  # interleaved (S1, St) per (polarity, pixel) cell
+    touched = np.empty(min(4 * n, 2 * hw), dtype=np.int64)
+    out = np.zeros((k_fields, num_patches))
+    for k in range(k_fields):
+        nt = 0
+        for i in range(n):
+            dt = 0.5 - tau[i]
+            x0, y0, fx, fy = _cell(x[i] + dt * u[k, i], y[i] + dt * v[k, i])
+            base = pol[i] * hw
+            for c in range(4):
+                xx = x0 + (c & 1)
+                yy = y0 + (c >> 1)
+                if xx < 0 or xx >= width or yy < 0 or yy >= height:
+                    continue
+                w = (fx if (c & 1) else 1.0 - fx) * (fy if (c >> 1) else 1.0 - fy)
+                if w <= 0.0:
+                    continue
+                q = 2 * (base + yy * width + xx)
+                if ws[q] == 0.0:
+                    touched[nt] = q
+                    nt += 1
+                ws[q] += w
+                ws[q + 1] += w * tau[i]
+        for j in range(nt):  # per cell: T^2 / S1, the share of one unit of weight
+            q = touched[j]
+            t = ws[q + 1] / (ws[q] + eps)
+            ws[q + 1] = t * t / ws[q]
+        for i in range(n):
+            dt = 0.5 - tau[i]
+            x0, y0, fx, fy = _cell(x[i] + dt * u[k, i], y[i] + dt * v[k, i])
+            base = pol[i] * hw
+            acc = 0.0
+            for c in range(4):
+                xx = x0 + (c & 1)
+                yy = y0 + (c >> 1)
+                if xx < 0 or xx >= width or yy < 0 or yy >= height:
+                    continue
+                w = (fx if (c & 1) else 1.0 - fx) * (fy if (c >> 1) else 1.0 - fy)
+                if w > 0.0:
+                    acc += w * ws[2 * (base + yy * width + xx) + 1]
+            out[k, owner[i]] += acc
+        for j in range(nt):
+            q = touched[j]
+            ws[q] = 0.0
+            ws[q + 1] = 0.0
+    return out
+
+
+def patch_scores(x, y, tau, pol, u, v, owner, num_patches: int, shape: tuple[int, int],
+                 eps: float) -> np.ndarray:
+    """Scores (K, num_patches) of K candidate fields.
+
+    Args:
+        x, y: (N,) canvas coordinates. tau: (N,) normalised time. pol: (N,) channel 0/1.
+        u, v: (K, N) per-event flows of each field, canvas pixels per window.
+        owner: (N,) patch index of each event. shape: (height, width) of the canvas.
+        eps: the denominator offset of T.
+    """
+    u = np.ascontiguousarray(np.atleast_2d(u), dtype=np.float64)
+    v = np.ascontiguousarray(np.atleast_2d(v), dtype=np.float64)
+    if u.shape != v.shape or u.shape[1] != np.shape(x)[0]:
+        raise ValueError(f"u and v must both be (K, N) with N = {np.shape(x)[0]}, got {u.shape}, {v.shape}")
+    return _scores_kernel(np.ascontiguousarray(x, np.float64), np.ascontiguousarray(y, np.float64),
+                          np.ascontiguousarray(tau, np.float64), np.ascontiguousarray(pol, np.int64), u, v,
+                          np.ascontiguousarray(owner, np.int64), int(num_patches), int(shape[0]),
+                          int(shape[1]), float(eps))

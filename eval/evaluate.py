@@ -1,0 +1,746 @@
+"""Evaluation runner: score a result file (``cmax solve``'s format) against MVSEC-layout ground truth.
+
+:func:`evaluate_flow` takes an MVSEC ``*_data.hdf5`` (events and frame times), a ``*_gt.hdf5`` (or
+EV-FlowNet's ``*_gt_flow_dist.npz``) and a result file (:mod:`cmax.result_file`) whose windows run from
+grayscale frame ``i`` to frame ``i + dt``. For every window (MVSEC.md section 4):
+
+1. GT displacement over ``[t0, t1]`` by EV-FlowNet's propagation of ``flow_dist``
+   (:func:`eval.flow_gt.propagate_flow_gt`);
+2. the event-count image of the window's events ``t0 <= t < t1`` (the data file's frame-window index
+   range, :meth:`eval.mvsec.MvsecData.frame_windows`);
+3. the predicted displacement ``flow_px_per_s * (t1 - t0)`` [px];
+4. :func:`eval.metrics.flow_error` under the protocol (``standard``, ``evflownet`` or any
+   :class:`eval.protocols.FlowProtocol`); outdoor sequences (names starting with ``outdoor``) drop the hood.
+
+Sequence figures are the mean over evaluated windows of the per-window figures (AEE = per-window mean
+EE, then mean over windows; :func:`eval.metrics.aggregate_flow_errors`). When the sequence has an
+evaluated section (:data:`eval.protocols.EVALUATED_SECTIONS`: outdoor_day1 222.4-240.4 s after the first
+event, indoor_flying GT frames ...), only windows inside it are scored (``section="auto"``; ``"all"``
+scores every window).
+
+Windows that cannot be scored are kept in the per-window list with a status instead of an exception:
+
+* ``pred_not_ok: <status>``: the result file flagged the window (too few events, solver error ...);
+* ``outside_section``: outside the evaluated section;
+* ``outside_gt: <reason>``: the GT flow does not cover the window (GT timestamps outside it);
+* ``empty_window``: no event in the window;
+* ``no_pixels``: no pixel survives the protocol's masks;
+* ``pred_nonfinite: <reason>``: NaN/inf predicted flow on evaluated pixels.
+
+Input that is wrong for the whole run raises :class:`EvaluationError` (a ``ValueError``) naming the
+problem: missing files or keys, data / GT / prediction of different resolution, data and GT of
+different sequences (non-overlapping times, or different names in ``X_data.hdf5`` / ``Y_gt.hdf5`` /
+the prediction's ``source_file``), prediction windows that are not the data's frame windows for the
+requested ``dt`` (the message names the offending window and the dt it does span).
+
+Output, in ``out_dir`` (written atomically; nothing half-written):
+
+* ``metrics.json``::
+
+    {"format": "cmax-metrics", "format_version": 1, "method", "sequence", "dt", "camera",
+     "protocol": FlowProtocol.to_dict(), "outdoor": bool, "section": {...} | null,
+     "files": {"data", "gt", "pred"}, "pred_attrs": {...},
+     "sequence_metrics": {"aee", "outlier_pct", "n_windows", "n_empty", "n_pixels",
+                          "n_windows_total", "status_counts"},      # absent if no window was scored
+     "windows": [{"k", "frame", "t0_s", "t1_s", "status", "aee", "outlier_pct", "n_pixels",
+                  "n_events"}, ...],                                # NaN written as null
+     "egomotion": {"arpe_deg", "arre_rad", "arre_norm", "n_windows"},   # when the result has velocities
+     "depth": {"10": m, "20": m, "30": m}, "depth_details": {...},      # when the result has depth
+     "figures": ["figures/window_00012.png", ...]}
+
+  read by :func:`eval.tables.load_results`.
+* ``figures/``: a few windows (:func:`eval.figures.save_window_figure`) and, with egomotion, the
+  trajectory (:func:`eval.figures.save_trajectory_figure`).
+* ``.evaluate_parts/``: the per-window cache (``manifest.json`` and ``windows.jsonl``, one JSON
+  record per finished window). ``resume=True`` reuses it when the inputs and settings are unchanged
+  (otherwise an error says what changed); without ``resume`` it is discarded.
+
+Optional depth and egomotion (used when the result file has these extra per-window arrays):
+
+* ``depth_m`` (K, H, W) metres, or ``inverse_depth`` (K, H, W) 1/m (``depth = 1 / inverse_depth``;
+  non-positive values are infinite depth): compared with the GT depth frame nearest to ``t0``
+  (within half a GT depth interval) over pixels with events, at 10/20/30 m
+  (:func:`eval.metrics.depth_errors`, MVSEC.md section 5).
+* ``angular_velocity_rad_per_s`` (K, 3) and optionally ``linear_velocity`` (K, 3) (any unit; only
+  the direction is scored): the camera's velocity in its own frame at ``t0``, constant over the
+  window, so the predicted relative pose is ``R = exp(hat(w) (t1 - t0))``, ``t = v (t1 - t0)``; compared
+  with ``inv(T_w_c(t0)) T_w_c(t1)`` of the GT poses (interpolated, :func:`eval.metrics.pose_at`):
+  ARRE (rotation-angle norm) and, with ``linear_velocity``, ARPE. Without ``linear_velocity`` the
+  ``egomotion`` entry is replaced by ``rotation`` (``arre_rad`` only), which the tables ignore.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import shutil
+import tempfile
+import warnings
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from cmax.events import EventsError
+from cmax.result_file import ResultFileError, read_result, read_window_flow
+from eval.flow_gt import FlowGTError, propagate_flow_gt
+from eval.metrics import (
+    MetricsError,
+    aggregate_depth_errors,
+    arpe_deg,
+    arre_rad,
+    depth_errors,
+    event_count_image,
+    flow_error,
+    flow_eval_mask,
+    pose_at,
+    relative_pose,
+)
+from eval.mvsec import MvsecData, MvsecFormatError
+from eval.mvsec_gt import MvsecGT, MvsecGTError, load_evflownet_flow_npz
+from eval.protocols import (
+    EVALUATED_SECTIONS,
+    FlowProtocol,
+    ProtocolError,
+    get_protocol,
+    is_outdoor,
+    section_time_range,
+)
+
+__all__ = [
+    "METRICS_FORMAT",
+    "METRICS_VERSION",
+    "PARTS_DIR",
+    "EvaluationError",
+    "evaluate_flow",
+    "match_frame_windows",
+    "sequence_name_from_path",
+]
+
+METRICS_FORMAT = "cmax-metrics"
+METRICS_VERSION = 1
+PARTS_DIR = ".evaluate_parts"
+_DEPTH_THRESHOLDS = (10.0, 20.0, 30.0)
+
+
+class EvaluationError(ValueError):
+    """Input that makes the whole evaluation impossible (the message names the file and the problem)."""
+
+
+# ------------------------------------------------------------------------------------------ helpers
+
+def sequence_name_from_path(path: str | os.PathLike) -> str:
+    """Sequence name of an MVSEC file name: ``outdoor_day1_data.hdf5`` -> ``outdoor_day1``;
+    ``X_gt.hdf5`` and ``X_gt_flow_dist.npz`` -> ``X``; other names -> the stem."""
+    stem = Path(path).name
+    for suffix in (".hdf5", ".h5", ".npz"):
+        if stem.lower().endswith(suffix):
+            stem = stem[: -len(suffix)]
+            break
+    for tail in ("_gt_flow_dist", "_data", "_gt"):
+        if stem.endswith(tail) and len(stem) > len(tail):
+            return stem[: -len(tail)]
+    return stem
+
+
+def _clean(value):
+    """JSON-ready copy: NaN/inf -> None, numpy scalars/arrays -> Python, tuples -> lists."""
+    if isinstance(value, dict):
+        return {str(k): _clean(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_clean(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _clean(value.tolist())
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, Path):
+        return str(value)
+    return value
+
+
+def _write_json_atomic(path: Path, obj) -> None:
+    text = json.dumps(_clean(obj), indent=1, allow_nan=False)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text + "\n")
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _file_id(path: Path) -> dict:
+    st = path.stat()
+    return {"path": str(path.resolve()), "size": int(st.st_size), "mtime_ns": int(st.st_mtime_ns)}
+
+
+def _one_line(text: str, limit: int = 200) -> str:
+    text = " ".join(str(text).split())
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def match_frame_windows(frame_ts, t0_s, t1_s, dt: int, tol_s: float = 1e-6) -> tuple[np.ndarray, list[str]]:
+    """Frame index ``i`` of each window, checking that window ``k`` runs from frame ``i`` to ``i + dt``.
+
+    Args:
+        frame_ts: (M,) grayscale frame times [s] (non-decreasing).
+        t0_s, t1_s: (K,) window starts and ends [s].
+        dt: frames per window.
+        tol_s: time tolerance [s].
+    Returns:
+        frames: (K,) int64 frame index of each window start (-1 where the start is no frame time);
+        problems: one message per window that does not match (empty when all match).
+    """
+    ts = np.asarray(frame_ts, dtype=np.float64)
+    t0 = np.asarray(t0_s, dtype=np.float64)
+    t1 = np.asarray(t1_s, dtype=np.float64)
+
+    def nearest(t: np.ndarray) -> np.ndarray:
+        if ts.size == 0:
+            return np.full(t.shape, -1, dtype=np.int64)
+        i = np.clip(np.searchsorted(ts, t - tol_s, side="left"), 0, ts.size - 1)
+        ok = np.abs(ts[i] - t) <= tol_s
+        return np.where(ok, i, -1).astype(np.int64)
+
+    i0 = nearest(t0)
+    i1 = nearest(t1)
+    problems = []
+    for k in range(t0.shape[0]):
+        dur_ms = 1e3 * (t1[k] - t0[k])
+        where = f"window {k} [{t0[k]!r}, {t1[k]!r}] ({dur_ms:.2f} ms)"
+        if i0[k] < 0:
+            problems.append(f"{where} starts at no grayscale frame time")
+        elif i1[k] < 0:
+            problems.append(f"{where} starts at frame {i0[k]} but ends at no frame time")
+        elif i1[k] - i0[k] != dt:
+            problems.append(f"{where} spans frames {i0[k]} -> {i1[k]} (dt = {i1[k] - i0[k]}), not dt = {dt}")
+    return i0, problems
+
+
+def _rotvec_to_matrix(rv: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_rotvec(np.asarray(rv, dtype=np.float64)).as_matrix()
+
+
+# ------------------------------------------------------------------------------------------ inputs
+
+class _Inputs:
+    """The opened files and everything derived from them that the per-window work needs."""
+
+    def __init__(self, data_path, gt_path, pred_path, dt: int, camera: str, check_names: bool,
+                 time_tol_s: float) -> None:
+        self.data_path, self.gt_path, self.pred_path = Path(data_path), Path(gt_path), Path(pred_path)
+        self.data = self.gt = None
+        try:
+            self._open(dt, camera, check_names, time_tol_s)
+        except BaseException:
+            self.close()
+            raise
+
+    def _open(self, dt: int, camera: str, check_names: bool, time_tol_s: float) -> None:
+        for label, p in (("data", self.data_path), ("GT", self.gt_path), ("prediction", self.pred_path)):
+            if not p.is_file():
+                raise EvaluationError(f"{p}: {label} file not found")
+        try:
+            self.data = MvsecData(self.data_path, camera).open()
+            for key in ("image_raw_ts", "image_raw_event_inds"):
+                if not self.data.has(key):
+                    raise EvaluationError(f"{self.data_path}: davis/{camera}/{key}: missing key (needed for "
+                                          f"the frame windows)")
+            self.frame_ts = self.data.image_ts
+        except MvsecFormatError as exc:
+            raise EvaluationError(str(exc)) from exc
+        try:
+            if self.gt_path.suffix.lower() == ".npz":
+                self.gt = load_evflownet_flow_npz(self.gt_path)
+            else:
+                self.gt = MvsecGT(self.gt_path)
+            if not isinstance(self.gt, MvsecGT) or self.gt.has("flow_dist"):
+                self.gt_ts = np.asarray(self.gt.flow_dist_ts, dtype=np.float64)
+            else:
+                raise EvaluationError(f"{self.gt_path}: missing key davis/left/flow_dist (needed for flow)")
+            gt_size = self.gt.sensor_size
+        except MvsecGTError as exc:
+            raise EvaluationError(str(exc)) from exc
+        try:
+            self.pred = read_result(self.pred_path, load_flow=False)
+        except ResultFileError as exc:
+            raise EvaluationError(str(exc)) from exc
+
+        sizes = {"data": tuple(self.data.sensor_size), "GT": tuple(gt_size),
+                 "prediction": tuple(self.pred.sensor_size)}
+        if len(set(sizes.values())) > 1:
+            desc = ", ".join(f"{k} {v[0]}x{v[1]}" for k, v in sizes.items())
+            raise EvaluationError(f"resolution mismatch (H x W): {desc} ({self.data_path}, {self.gt_path}, "
+                                  f"{self.pred_path}); the files are not of one sequence/camera")
+        self.sensor_size = sizes["data"]
+
+        if check_names:
+            names = {"data": sequence_name_from_path(self.data_path),
+                     "GT": sequence_name_from_path(self.gt_path)}
+            src = self.pred.attrs.get("source_file")
+            if isinstance(src, str) and src:
+                names["prediction's source_file"] = sequence_name_from_path(src)
+            if len(set(names.values())) > 1:
+                desc = ", ".join(f"{k} {v!r}" for k, v in names.items())
+                raise EvaluationError(f"the files name different sequences: {desc}; pass matching files "
+                                      "(or disable the name check if the files were renamed)")
+        pred_camera = self.pred.attrs.get("camera")
+        if isinstance(pred_camera, str) and pred_camera != camera:
+            raise EvaluationError(f"{self.pred_path}: solved on the {pred_camera} camera, but the {camera} "
+                                  f"camera is evaluated")
+        pred_dt = self.pred.attrs.get("dt_frames")
+        if pred_dt is not None and int(pred_dt) != int(dt):
+            raise EvaluationError(f"{self.pred_path}: windows were made with dt = {pred_dt} frames "
+                                  f"(attribute dt_frames), but dt = {dt} is evaluated")
+
+        n = self.data.num_events
+        if n == 0:
+            raise EvaluationError(f"{self.data_path}: davis/{camera}/events is empty")
+        self.first_event_t = float(self.data.events_array(0, 1)[0, 2])
+        self.last_event_t = float(self.data.events_array(n - 1, n)[0, 2])
+        if self.gt_ts.size < 2:
+            raise EvaluationError(f"{self.gt_path}: needs at least two GT flow timestamps, "
+                                  f"has {self.gt_ts.size}")
+        if self.gt_ts[-1] < self.first_event_t or self.gt_ts[0] > self.last_event_t:
+            raise EvaluationError(
+                f"GT flow times [{self.gt_ts[0]!r}, {self.gt_ts[-1]!r}] s ({self.gt_path}) do not overlap "
+                f"the events [{self.first_event_t!r}, {self.last_event_t!r}] s ({self.data_path}): data "
+                "and GT of different sequences?")
+
+        frames, problems = match_frame_windows(self.frame_ts, self.pred.t0_s, self.pred.t1_s, dt, time_tol_s)
+        if problems:
+            spans = {int(m.group(1)) for m in (re.search(r"\(dt = (\d+)\)", p) for p in problems) if m}
+            hint = (f"; the prediction looks like dt = {spans.pop()}" if len(spans) == 1 and
+                    len(problems) == len(self.pred) else "")
+            med = (1e3 * float(np.median(self.frame_ts[dt:] - self.frame_ts[:-dt]))
+                   if self.frame_ts.size > dt else float("nan"))
+            raise EvaluationError(
+                f"{self.pred_path}: {len(problems)} of {len(self.pred)} windows do not match the grayscale "
+                f"frame windows of {self.data_path} for dt = {dt} (median {med:.2f} ms): {problems[0]}"
+                + (f"; {problems[1]}" if len(problems) > 1 else "") + hint)
+        self.frames = frames
+        self.frame_ranges = {}  # frame index -> (e0, e1), the events t0 <= t < t1 per the data file
+        windows = self.data.frame_windows(dt) if len(self.pred) else []
+        for i, (_, _, e0, e1) in enumerate(windows):
+            self.frame_ranges[i] = (e0, e1)
+        self.index_mismatches = 0
+        if self.pred.event_i0 is not None and self.pred.event_i1 is not None:
+            for k, i in enumerate(frames):
+                e0, e1 = self.frame_ranges.get(int(i), (-1, -1))
+                p0, p1 = int(self.pred.event_i0[k]), int(self.pred.event_i1[k])
+                if p0 >= 0 and p1 >= 0 and (p0, p1) != (e0, e1):
+                    self.index_mismatches += 1
+            if self.index_mismatches:
+                warnings.warn(f"{self.pred_path}: {self.index_mismatches} windows' event_i0/event_i1 "
+                              f"differ from the data file's frame windows ({self.data_path}); the data "
+                              "file's ranges are used", stacklevel=3)
+
+    def close(self) -> None:
+        if self.data is not None:
+            self.data.close()
+        if isinstance(self.gt, MvsecGT):
+            self.gt.close()
+
+    def window(self, k: int):
+        """(t0, t1, frame, e0, e1) of window k."""
+        i = int(self.frames[k])
+        e0, e1 = self.frame_ranges[i]
+        return float(self.pred.t0_s[k]), float(self.pred.t1_s[k]), i, e0, e1
+
+    def gt_flow(self, t0: float, t1: float):
+        return propagate_flow_gt(self.gt_ts, self.gt.flow_dist, t0, t1)
+
+    def events(self, e0: int, e1: int):
+        try:
+            return self.data.events(e0, e1)
+        except (MvsecFormatError, EventsError) as exc:
+            raise EvaluationError(str(exc)) from exc
+
+    def pred_px(self, k: int, t0: float, t1: float) -> np.ndarray:
+        return read_window_flow(self.pred_path, k).astype(np.float64) * (t1 - t0)
+
+
+# ------------------------------------------------------------------------------------------ flow
+
+def _evaluate_window(inp: _Inputs, k: int, protocol: FlowProtocol, outdoor: bool, section) -> dict:
+    t0, t1, frame, e0, e1 = inp.window(k)
+    rec = {"k": int(k), "frame": int(frame), "t0_s": t0, "t1_s": t1, "status": "ok", "aee": None,
+           "outlier_pct": None, "n_pixels": 0, "n_events": int(max(e1 - e0, 0))}
+    status = inp.pred.status[k]
+    if status != "ok":
+        rec["status"] = f"pred_not_ok: {_one_line(status)}"
+        return rec
+    if section is not None and not (section[0] <= t0 and t1 <= section[1]):
+        rec["status"] = "outside_section"
+        return rec
+    try:
+        gt_px, gt_valid = inp.gt_flow(t0, t1)
+    except FlowGTError as exc:
+        rec["status"] = f"outside_gt: {_one_line(exc)}"
+        return rec
+    if e1 <= e0:
+        rec["status"] = "empty_window"
+        return rec
+    ev = inp.events(e0, e1)
+    count = event_count_image(ev.x, ev.y, inp.sensor_size)
+    pred = inp.pred_px(k, t0, t1)
+    try:
+        res = flow_error(pred, gt_px, count, protocol, outdoor, gt_valid)
+    except MetricsError as exc:
+        rec["status"] = f"pred_nonfinite: {_one_line(exc)}"
+        return rec
+    rec.update(aee=res["aee"], outlier_pct=res["outlier_pct"], n_pixels=int(res["n_pixels"]))
+    if res["n_pixels"] == 0:
+        rec["status"] = "no_pixels"
+    return rec
+
+
+def _aggregate(records: list[dict]) -> dict | None:
+    counts: dict[str, int] = {}
+    for r in records:
+        key = r["status"].split(":")[0]
+        counts[key] = counts.get(key, 0) + 1
+    used = [r for r in records if r["status"] == "ok"]
+    if not used:
+        return None
+    aee = [float(r["aee"]) for r in used]
+    out = [float(r["outlier_pct"]) for r in used]
+    return {"aee": float(np.mean(aee)), "outlier_pct": float(np.mean(out)), "n_windows": len(used),
+            "n_empty": len(records) - len(used), "n_pixels": int(sum(r["n_pixels"] for r in used)),
+            "n_windows_total": len(records), "status_counts": counts}
+
+
+# ------------------------------------------------------------------------------------------ cache
+
+class _Parts:
+    """``out_dir/.evaluate_parts``: manifest.json + windows.jsonl (one record per finished window)."""
+
+    def __init__(self, out_dir: Path, manifest: dict, resume: bool) -> None:
+        self.dir = out_dir / PARTS_DIR
+        self.records: dict[int, dict] = {}
+        manifest = json.loads(json.dumps(_clean(manifest)))
+        mpath = self.dir / "manifest.json"
+        if resume and mpath.is_file():
+            try:
+                old = json.loads(mpath.read_text())
+            except (OSError, json.JSONDecodeError):
+                old = None
+            if old is not None and old != manifest:
+                diff = sorted(k for k in set(old) | set(manifest) if old.get(k) != manifest.get(k))
+                raise EvaluationError(f"{out_dir}: cannot resume: the earlier evaluation there used "
+                                      f"different {', '.join(diff)}; use another --out folder or run "
+                                      "without --resume")
+            if old is not None:
+                self._load()
+        if not self.records:
+            if self.dir.exists():
+                shutil.rmtree(self.dir)
+            self.dir.mkdir(parents=True)
+            _write_json_atomic(mpath, manifest)
+        self._fh = open(self.dir / "windows.jsonl", "a")  # noqa: SIM115 (closed by close())
+
+    def _load(self) -> None:
+        path = self.dir / "windows.jsonl"
+        if not path.is_file():
+            return
+        good = []
+        for line in path.read_text().splitlines():
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError:
+                continue  # a line cut by an interruption
+            if isinstance(rec, dict) and "k" in rec:
+                self.records[int(rec["k"])] = rec
+                good.append(line)
+        # rewrite without broken lines, so appends start on a fresh line
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text("".join(g + "\n" for g in good))
+        os.replace(tmp, path)
+
+    def add(self, rec: dict) -> None:
+        self.records[int(rec["k"])] = rec
+        self._fh.write(json.dumps(_clean(rec), allow_nan=False) + "\n")
+        self._fh.flush()
+
+    def close(self) -> None:
+        self._fh.close()
+
+
+# ------------------------------------------------------------------------------------------ depth, egomotion
+
+def _evaluate_depth(inp: _Inputs, ks: list[int], key: str) -> dict | None:
+    if not isinstance(inp.gt, MvsecGT) or not inp.gt.has("depth_image_rect"):
+        return None
+    dts = inp.gt.depth_ts
+    if dts.size == 0:
+        return None
+    half = 0.5 * float(np.median(np.diff(dts))) if dts.size > 1 else float("inf")
+    arr = inp.pred.extras[key]
+    per_frame, skipped = [], {}
+    for k in ks:
+        t0, t1, _, e0, e1 = inp.window(k)
+        j = int(np.argmin(np.abs(dts - t0)))
+        if abs(dts[j] - t0) > half or e1 <= e0:
+            skipped["no_gt_depth_or_events"] = skipped.get("no_gt_depth_or_events", 0) + 1
+            continue
+        pred = np.asarray(arr[k], dtype=np.float64)
+        if key == "inverse_depth":
+            with np.errstate(divide="ignore"):
+                pred = np.where(pred > 0, 1.0 / pred, np.inf)
+        ev = inp.events(e0, e1)
+        mask = event_count_image(ev.x, ev.y, inp.sensor_size) > 0
+        try:
+            per_frame.append(depth_errors(pred, inp.gt.depth(j), mask, _DEPTH_THRESHOLDS))
+        except MetricsError:
+            skipped["nonfinite_prediction"] = skipped.get("nonfinite_prediction", 0) + 1
+    if not per_frame:
+        return {"details": {"source_key": key, "n_frames": 0, "skipped": skipped}}
+    agg = aggregate_depth_errors(per_frame)
+    return {"depth": {str(int(c)): v["error_m"] for c, v in agg.items()},
+            "details": {"source_key": key, "per_threshold": {str(int(c)): v for c, v in agg.items()},
+                        "skipped": skipped}}
+
+
+def _evaluate_egomotion(inp: _Inputs, ks: list[int]) -> dict | None:
+    if not isinstance(inp.gt, MvsecGT) or not inp.gt.has("pose"):
+        return None
+    pts, poses = inp.gt.pose_ts, inp.gt.poses()
+    if pts.size < 2:
+        return None
+    w = inp.pred.extras["angular_velocity_rad_per_s"]
+    v = inp.pred.extras.get("linear_velocity")
+    r_pred, r_gt, t_pred, t_gt, used, traj = [], [], [], [], [], []
+    for k in ks:
+        t0, t1, _, _, _ = inp.window(k)
+        if not (pts[0] <= t0 and t1 <= pts[-1]):
+            continue
+        wk = np.asarray(w[k], dtype=np.float64)
+        vk = None if v is None else np.asarray(v[k], dtype=np.float64)
+        if not np.all(np.isfinite(wk)) or (vk is not None and not np.all(np.isfinite(vk))):
+            continue
+        T0, T1 = pose_at(pts, poses, t0), pose_at(pts, poses, t1)
+        rel = relative_pose(T0, T1)
+        if vk is not None and (np.linalg.norm(vk) == 0 or np.linalg.norm(rel[:3, 3]) == 0):
+            continue
+        r_pred.append(_rotvec_to_matrix(wk * (t1 - t0)))
+        r_gt.append(rel[:3, :3])
+        if vk is not None:
+            t_pred.append(vk * (t1 - t0))
+            t_gt.append(rel[:3, 3])
+        used.append(k)
+        traj.append((t0, t1, T0, T1, r_pred[-1], None if vk is None else t_pred[-1]))
+    if not used:
+        return {"rotation": {"arre_rad": None, "n_windows": 0}}
+    out = {"arre_rad": arre_rad(np.array(r_pred), np.array(r_gt), "angle"), "arre_norm": "angle",
+           "n_windows": len(used)}
+    if t_pred:
+        out["arpe_deg"] = arpe_deg(np.array(t_pred), np.array(t_gt))
+        return {"egomotion": out, "trajectory": traj}
+    return {"rotation": out}
+
+
+def _trajectory(traj, tol_s: float):
+    """GT and estimated positions at the ends of a chain of non-overlapping windows. The estimate
+    composes the predicted relative poses, each translation scaled to the GT translation length (a
+    monocular estimate has no scale); it restarts from the GT pose after a gap between windows."""
+    gt_xyz, est_xyz, ts = [], [], []
+    last_t1, T_est = None, None
+    for t0, t1, T0, T1, R, t in traj:
+        if last_t1 is not None and t0 < last_t1 - tol_s:
+            continue  # overlaps the previous window (dt > frame step)
+        if last_t1 is None or abs(t0 - last_t1) > tol_s:
+            T_est = T0.copy()
+            gt_xyz.append(T0[:3, 3])
+            est_xyz.append(T_est[:3, 3].copy())
+            ts.append(t0)
+        rel_gt = relative_pose(T0, T1)
+        step = np.eye(4)
+        step[:3, :3] = R
+        n = np.linalg.norm(t)
+        step[:3, 3] = t / n * np.linalg.norm(rel_gt[:3, 3]) if n > 0 else 0.0
+        T_est = T_est @ step
+        gt_xyz.append(T1[:3, 3])
+        est_xyz.append(T_est[:3, 3].copy())
+        ts.append(t1)
+        last_t1 = t1
+    return np.array(gt_xyz), np.array(est_xyz), np.array(ts)
+
+
+# ------------------------------------------------------------------------------------------ figures
+
+def _pick(ks: list[int], count: int) -> list[int]:
+    if count <= 0 or not ks:
+        return []
+    idx = np.unique(np.linspace(0, len(ks) - 1, min(count, len(ks))).round().astype(int))
+    return [ks[i] for i in idx]
+
+
+def _window_figures(inp: _Inputs, records: dict, protocol, outdoor, out_dir: Path, count: int,
+                    sequence: str, method: str, dt: int) -> list[str]:
+    from eval.figures import save_window_figure
+
+    ok = sorted(k for k, r in records.items() if r["status"] == "ok")
+    written = []
+    for k in _pick(ok, count):
+        t0, t1, frame, e0, e1 = inp.window(k)
+        gt_px, gt_valid = inp.gt_flow(t0, t1)
+        ev = inp.events(e0, e1)
+        count_img = event_count_image(ev.x, ev.y, inp.sensor_size)
+        flow = read_window_flow(inp.pred_path, k).astype(np.float64)
+        mask = flow_eval_mask(gt_px, count_img, protocol, outdoor, gt_valid)
+        rec = records[k]
+        rel = Path("figures") / f"window_{k:05d}.png"
+        save_window_figure(out_dir / rel, gt_px, flow * (t1 - t0), count_img, mask, events=ev,
+                           flow_px_per_s=flow, t_ref_s=t0,
+                           title=f"{method} on {sequence}, window {k} (frames {frame} -> {frame + dt}, "
+                                 f"{1e3 * (t1 - t0):.1f} ms): AEE {rec['aee']:.3f} px, "
+                                 f"{rec['outlier_pct']:.1f} % outliers ({protocol.name})")
+        written.append(str(rel))
+    return written
+
+
+# ------------------------------------------------------------------------------------------ runner
+
+def evaluate_flow(data_path, gt_path, pred_path, dt: int, protocol: str | FlowProtocol = "standard",
+                  out_dir=None, method: str | None = None, sequence: str | None = None, resume: bool = False,
+                  progress: bool = True, *, camera: str = "left", section: str = "auto", figures: int = 3,
+                  check_names: bool = True, time_tol_s: float = 1e-6) -> dict:
+    """Evaluate a result file's flow (and depth / egomotion when present) against MVSEC-layout GT.
+
+    Args:
+        data_path: MVSEC ``*_data.hdf5`` (events, ``image_raw_ts``, ``image_raw_event_inds``).
+        gt_path: ``*_gt.hdf5`` (``flow_dist``, ``flow_dist_ts``; depth/pose optional) or EV-FlowNet's
+            ``*_gt_flow_dist.npz``.
+        pred_path: result file (:mod:`cmax.result_file`) with windows from frame ``i`` to ``i + dt``.
+        dt: frames per window (1 or 4 in the paper; any positive integer accepted).
+        protocol: "standard", "evflownet" or a :class:`eval.protocols.FlowProtocol`.
+        out_dir: folder for ``metrics.json``, ``figures/`` and the cache (required).
+        method: row label in tables (default the result's ``method`` attribute, else its file stem).
+        sequence: sequence name (default from the data file name, ``X_data.hdf5`` -> ``X``); decides
+            outdoor hood cropping and the evaluated section.
+        resume: reuse finished windows of an earlier, interrupted run into ``out_dir``.
+        progress: tqdm progress bar on stderr.
+        camera: "left" (MVSEC's GT is for the left camera).
+        section: "auto" (restrict to :data:`eval.protocols.EVALUATED_SECTIONS` when the sequence has
+            one) or "all".
+        figures: number of example windows drawn into ``out_dir/figures`` (0: none).
+        check_names: reject files whose names give different sequences.
+        time_tol_s: tolerance when matching window times to frame times [s].
+    Returns:
+        The ``metrics.json`` content (see the module docstring) plus ``"path"`` (the file written).
+    Raises:
+        EvaluationError: see the module docstring.
+    """
+    if out_dir is None:
+        raise EvaluationError("out_dir is required")
+    if isinstance(dt, bool) or not isinstance(dt, (int, np.integer)) or dt < 1:
+        raise EvaluationError(f"dt must be a positive number of frames, got {dt!r}")
+    dt = int(dt)
+    if section not in ("auto", "all"):
+        raise EvaluationError(f"section must be 'auto' or 'all', got {section!r}")
+    if isinstance(protocol, str):
+        try:
+            protocol = get_protocol(protocol)
+        except ProtocolError as exc:
+            raise EvaluationError(str(exc)) from exc
+    elif not isinstance(protocol, FlowProtocol):
+        raise EvaluationError(f"protocol must be a name or a FlowProtocol, got {type(protocol).__name__}")
+    out_dir = Path(out_dir)
+    for p in (data_path, gt_path, pred_path):
+        if out_dir.exists() and Path(p).resolve() == out_dir.resolve():
+            raise EvaluationError(f"out_dir {out_dir} is one of the input files")
+
+    inp = _Inputs(data_path, gt_path, pred_path, dt, camera, check_names, time_tol_s)
+    try:
+        sequence = sequence or sequence_name_from_path(inp.data_path)
+        method = method or str(inp.pred.attrs.get("method") or inp.pred_path.stem)
+        outdoor = is_outdoor(sequence)
+        sec = None
+        sec_info = None
+        if section == "auto" and sequence in EVALUATED_SECTIONS:
+            try:
+                sec = section_time_range(sequence, first_event_t_s=inp.first_event_t, gt_ts=inp.gt_ts)
+            except ProtocolError as exc:
+                raise EvaluationError(f"{inp.gt_path}: {exc}") from exc
+            s = EVALUATED_SECTIONS[sequence]
+            sec_info = {"kind": s.kind, "start": s.start, "stop": s.stop, "t_start_s": sec[0],
+                        "t_end_s": sec[1]}
+        manifest = {"data": _file_id(inp.data_path), "gt": _file_id(inp.gt_path),
+                    "pred": _file_id(inp.pred_path), "dt": dt, "camera": camera,
+                    "protocol": protocol.to_dict(), "sequence": sequence, "outdoor": outdoor,
+                    "section": sec_info, "time_tol_s": time_tol_s}
+        out_dir.mkdir(parents=True, exist_ok=True)
+        parts = _Parts(out_dir, manifest, resume)
+        try:
+            todo = [k for k in range(len(inp.pred)) if k not in parts.records]
+            bar = tqdm(total=len(inp.pred), initial=len(inp.pred) - len(todo), disable=not progress,
+                       desc=f"cmax evaluate {sequence} dt={dt}", unit="win", leave=False)
+            with bar:
+                for k in todo:
+                    parts.add(_evaluate_window(inp, k, protocol, outdoor, sec))
+                    bar.update(1)
+        finally:
+            parts.close()
+        records = [parts.records[k] for k in range(len(inp.pred))]
+        metrics = {"format": METRICS_FORMAT, "format_version": METRICS_VERSION, "method": method,
+                   "sequence": sequence, "dt": dt, "camera": camera, "protocol": protocol.to_dict(),
+                   "outdoor": outdoor, "section": sec_info,
+                   "files": {"data": str(inp.data_path.resolve()), "gt": str(inp.gt_path.resolve()),
+                             "pred": str(inp.pred_path.resolve())},
+                   "pred_attrs": inp.pred.attrs}
+        agg = _aggregate(records)
+        if agg is not None:
+            metrics["sequence_metrics"] = agg
+        else:
+            counts: dict[str, int] = {}
+            for r in records:
+                counts[r["status"].split(":")[0]] = counts.get(r["status"].split(":")[0], 0) + 1
+            metrics["flow_not_evaluated"] = {"n_windows_total": len(records), "status_counts": counts}
+        if inp.index_mismatches:
+            metrics["notes"] = [f"{inp.index_mismatches} windows' event_i0/event_i1 differ from the data "
+                                "file's frame windows; the data file's ranges were used"]
+        # windows eligible for depth / egomotion: the prediction is ok and inside the section
+        eligible = [r["k"] for r in records if not r["status"].startswith(("pred_not_ok", "outside_section"))]
+        fig_paths: list[str] = []
+        depth_key = next((key for key in ("depth_m", "inverse_depth") if key in inp.pred.extras), None)
+        if depth_key is not None:
+            d = _evaluate_depth(inp, eligible, depth_key)
+            if d is not None:
+                if "depth" in d:
+                    metrics["depth"] = d["depth"]
+                metrics["depth_details"] = d["details"]
+        if "angular_velocity_rad_per_s" in inp.pred.extras:
+            e = _evaluate_egomotion(inp, eligible)
+            if e is not None and "egomotion" in e:
+                metrics["egomotion"] = e["egomotion"]
+                gt_xyz, est_xyz, ts = _trajectory(e["trajectory"], time_tol_s)
+                if figures > 0 and gt_xyz.shape[0] >= 2:
+                    from eval.figures import save_trajectory_figure
+
+                    rel = Path("figures") / "trajectory.png"
+                    save_trajectory_figure(out_dir / rel, gt_xyz, est_xyz, ts,
+                                           title=f"{method} on {sequence}")
+                    fig_paths.append(str(rel))
+            elif e is not None:
+                metrics["rotation"] = e["rotation"]
+        if figures > 0:
+            fig_paths = _window_figures(inp, parts.records, protocol, outdoor, out_dir, figures, sequence,
+                                        method, dt) + fig_paths
+        metrics["figures"] = fig_paths
+        metrics["windows"] = records
+        path = out_dir / "metrics.json"
+        _write_json_atomic(path, metrics)
+        result = json.loads(path.read_text())
+        result["path"] = str(path)
+        return result
+    finally:
+        inp.close()

@@ -1,0 +1,267 @@
+"""Evaluation figures (matplotlib, Agg backend, PNG written atomically).
+
+* :func:`save_window_figure`: one evaluated window: the event-count image, GT and predicted flow
+  coloured by direction on the pixels with events (Middlebury colour wheel, :func:`eval.colors.flow_to_rgb`,
+  with a colour-wheel inset; both panels share one saturation scale), the endpoint-error map on the
+  evaluated pixels, and, when the events are given, the image of warped events before (zero flow) and
+  after (predicted flow) motion compensation (paper eq. 4 with ``t_ref = t0``; images from
+  :func:`eval.figures_solve.warped_event_image`).
+* :func:`save_flow_figure`: a single flow field coloured by direction, with the inset.
+* :func:`save_trajectory_figure`: GT vs estimated camera positions (two planar projections and the
+  per-axis positions over time), from position arrays.
+
+Flows are displacements in pixels (2, H, W) = (dx, dy); positions in metres (N, 3).
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from eval.colors import color_wheel_image, flow_to_rgb
+from eval.figures_solve import warped_event_image
+
+__all__ = [
+    "FigureError",
+    "add_color_wheel_inset",
+    "flow_panel",
+    "save_figure_png",
+    "save_flow_figure",
+    "save_trajectory_figure",
+    "save_window_figure",
+]
+
+
+class FigureError(ValueError):
+    """Arrays that cannot be drawn as asked (shapes, empty input); the message names the argument."""
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def save_figure_png(fig, path: str | os.PathLike, dpi: int = 110) -> Path:
+    """Save a matplotlib figure as PNG through a temporary file in the target folder + ``os.replace``,
+    then close it. Returns the path."""
+    plt = _pyplot()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fig.savefig(fh, format="png", dpi=dpi)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    finally:
+        plt.close(fig)
+    return path
+
+
+def _flow(name: str, flow, shape=None) -> np.ndarray:
+    a = np.asarray(flow, dtype=np.float64)
+    if a.ndim != 3 or a.shape[0] != 2:
+        raise FigureError(f"{name}: expected flow of shape (2, H, W), got {a.shape}")
+    if shape is not None and a.shape[1:] != tuple(shape):
+        raise FigureError(f"{name}: resolution {a.shape[1:]} differs from {tuple(shape)}")
+    return a
+
+
+def _mask(name: str, mask, shape) -> np.ndarray | None:
+    if mask is None:
+        return None
+    m = np.asarray(mask)
+    if m.shape != tuple(shape):
+        raise FigureError(f"{name}: shape {m.shape} differs from the flow's {tuple(shape)}")
+    return m.astype(bool) if m.dtype == np.bool_ else m > 0
+
+
+def add_color_wheel_inset(ax, size: int = 64,
+                          loc: tuple[float, float, float, float] = (0.78, 0.74, 0.22, 0.26)):
+    """Draw the Middlebury colour-wheel legend (:func:`eval.colors.color_wheel_image`) in a corner of ``ax``.
+
+    ``loc`` is (x0, y0, width, height) in axes fractions. Returns the inset axes.
+    """
+    inset = ax.inset_axes(loc)
+    inset.imshow(color_wheel_image(size), interpolation="nearest")
+    inset.set_xticks([])
+    inset.set_yticks([])
+    for spine in inset.spines.values():
+        spine.set_visible(False)
+    return inset
+
+
+def flow_panel(ax, flow_px, mask=None, max_flow: float | None = None, title: str | None = None,
+               wheel: bool = True) -> float:
+    """Show a flow (2, H, W) coloured by direction on ``ax`` (pixels outside ``mask`` black).
+
+    Returns the ``max_flow`` used (the flow length at full saturation), so that panels can share it.
+    """
+    flow = _flow("flow_px", flow_px)
+    m = _mask("mask", mask, flow.shape[1:])
+    if max_flow is None:
+        shown = np.isfinite(flow).all(0) if m is None else (m & np.isfinite(flow).all(0))
+        mag = np.hypot(flow[0], flow[1])[shown]
+        max_flow = float(np.percentile(mag, 99)) if mag.size else 0.0
+        max_flow = max_flow if max_flow > 0 else 1.0
+    ax.imshow(flow_to_rgb(flow, mask=m, max_flow=max_flow), interpolation="nearest")
+    ax.set_xticks([])
+    ax.set_yticks([])
+    if title:
+        ax.set_title(title, fontsize=8)
+    if wheel:
+        add_color_wheel_inset(ax)
+    return max_flow
+
+
+def save_flow_figure(path: str | os.PathLike, flow_px, mask=None, title: str | None = None,
+                     max_flow: float | None = None) -> Path:
+    """PNG of one flow field (2, H, W) [px] coloured by direction on ``mask`` (e.g. pixels with events)."""
+    plt = _pyplot()
+    flow = _flow("flow_px", flow_px)
+    h, w = flow.shape[1:]
+    fig, ax = plt.subplots(1, 1, figsize=(5.0, 5.0 * h / w + 0.5))
+    used = flow_panel(ax, flow, mask, max_flow, None)
+    ax.set_title((title + "\n" if title else "") + f"full saturation at {used:.3g} px", fontsize=8)
+    fig.tight_layout()
+    return save_figure_png(fig, path)
+
+
+def save_window_figure(path: str | os.PathLike, gt_px, pred_px, event_count, eval_mask=None, *,
+                       events=None, flow_px_per_s=None, t_ref_s: float | None = None,
+                       title: str | None = None, max_ee_px: float | None = None) -> Path:
+    """PNG of one evaluated window.
+
+    Args:
+        path: the PNG.
+        gt_px, pred_px: (2, H, W) GT and predicted displacement over the window [px].
+        event_count: (H, W) events per pixel in the window (the flow panels show pixels with events).
+        eval_mask: (H, W) bool pixels the protocol evaluates (the error map shows those; default:
+            pixels with events and non-zero GT).
+        events: the window's :class:`cmax.events.Events`; with ``flow_px_per_s`` (2, H, W) [px/s] and
+            ``t_ref_s`` adds the images of warped events at zero and at the predicted flow.
+        title: figure title. max_ee_px: top of the error colour scale (default the 99th percentile).
+    """
+    plt = _pyplot()
+    gt = _flow("gt_px", gt_px)
+    pred = _flow("pred_px", pred_px, gt.shape[1:])
+    shape = gt.shape[1:]
+    count = np.asarray(event_count, dtype=np.float64)
+    if count.shape != shape:
+        raise FigureError(f"event_count: shape {count.shape} differs from the flow's {shape}")
+    has_events = count > 0
+    if eval_mask is None:
+        em = has_events & (np.hypot(gt[0], gt[1]) > 0)
+    else:
+        em = _mask("eval_mask", eval_mask, shape)
+    warp = events is not None and flow_px_per_s is not None and t_ref_s is not None
+    ncols = 6 if warp else 4
+    h, w = shape
+    fig, axes = plt.subplots(1, ncols, figsize=(2.9 * ncols, 2.9 * h / w + 0.9), squeeze=False)
+    axes = axes[0]
+    vmax = float(np.percentile(count[has_events], 99)) if has_events.any() else 1.0
+    axes[0].imshow(count, cmap="gray", vmin=0, vmax=max(vmax, 1e-9), interpolation="nearest")
+    axes[0].set_title(f"events ({int(count.sum())})", fontsize=8)
+    axes[0].set_xticks([])
+    axes[0].set_yticks([])
+    gt_mag = np.hypot(gt[0], gt[1])[has_events & np.isfinite(gt).all(0)]
+    shared = float(np.percentile(gt_mag, 99)) if gt_mag.size else 0.0
+    shared = shared if shared > 0 else None
+    shared = flow_panel(axes[1], gt, has_events, shared, "GT flow (pixels with events)")
+    flow_panel(axes[2], pred, has_events, shared, "predicted flow", wheel=False)
+    ee = np.sqrt((pred[0] - gt[0]) ** 2 + (pred[1] - gt[1]) ** 2)
+    ee_shown = np.where(em & np.isfinite(ee), ee, np.nan)
+    if max_ee_px is None:
+        vals = ee_shown[np.isfinite(ee_shown)]
+        max_ee_px = float(np.percentile(vals, 99)) if vals.size else 1.0
+        max_ee_px = max_ee_px if max_ee_px > 0 else 1.0
+    cmap = plt.get_cmap("inferno").copy()
+    cmap.set_bad("black")
+    im = axes[3].imshow(ee_shown, cmap=cmap, vmin=0, vmax=max_ee_px, interpolation="nearest")
+    vals = ee[em & np.isfinite(ee)]
+    aee = f"AEE {vals.mean():.3f} px over {vals.size} px" if vals.size else "no evaluated pixel"
+    axes[3].set_title(f"endpoint error [px]\n{aee}", fontsize=8)
+    axes[3].set_xticks([])
+    axes[3].set_yticks([])
+    fig.colorbar(im, ax=axes[3], fraction=0.046, pad=0.02)
+    if warp:
+        before = warped_event_image(events, None, float(t_ref_s), shape)
+        after = warped_event_image(events, np.asarray(flow_px_per_s), float(t_ref_s), shape)
+        top = float(np.percentile(before[before > 0], 99)) if np.any(before > 0) else 1.0
+        for ax, img, label in ((axes[4], before, "warped events, zero flow"),
+                               (axes[5], after, "warped events, predicted flow")):
+            ax.imshow(img, cmap="gray", vmin=0, vmax=max(top, 1e-9), interpolation="nearest")
+            ax.set_title(f"{label}\nvariance {img.var():.3g}", fontsize=8)
+            ax.set_xticks([])
+            ax.set_yticks([])
+    if title:
+        fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    return save_figure_png(fig, path)
+
+
+def _positions(name: str, a) -> np.ndarray:
+    p = np.asarray(a, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3 or p.shape[0] < 1:
+        raise FigureError(f"{name}: expected positions of shape (N, 3) with N >= 1, got {p.shape}")
+    if not np.all(np.isfinite(p)):
+        raise FigureError(f"{name}: holds NaN/inf")
+    return p
+
+
+def save_trajectory_figure(path: str | os.PathLike, gt_xyz, est_xyz, t_s=None, title: str | None = None,
+                           labels: tuple[str, str] = ("GT", "estimate")) -> Path:
+    """PNG of GT vs estimated camera positions.
+
+    Args:
+        gt_xyz, est_xyz: (N, 3) positions in metres (world frame), same N.
+        t_s: optional (N,) times [s] for the per-axis panel (default the sample index).
+        labels: legend entries.
+    Panels: x-y and x-z projections (equal axis scale) and x, y, z against time.
+    """
+    plt = _pyplot()
+    gt = _positions("gt_xyz", gt_xyz)
+    est = _positions("est_xyz", est_xyz)
+    if gt.shape != est.shape:
+        raise FigureError(f"gt_xyz {gt.shape} and est_xyz {est.shape} must have the same shape")
+    if t_s is None:
+        t = np.arange(gt.shape[0], dtype=np.float64)
+        t_label = "sample"
+    else:
+        t = np.asarray(t_s, dtype=np.float64)
+        if t.shape != (gt.shape[0],):
+            raise FigureError(f"t_s: expected shape ({gt.shape[0]},), got {t.shape}")
+        t = t - t[0]
+        t_label = "time [s]"
+    fig, axes = plt.subplots(1, 3, figsize=(13.0, 4.0))
+    for ax, (i, j) in zip(axes[:2], ((0, 1), (0, 2)), strict=True):
+        ax.plot(gt[:, i], gt[:, j], "-", color="k", lw=1.5, label=labels[0])
+        ax.plot(est[:, i], est[:, j], "--", color="tab:red", lw=1.2, label=labels[1])
+        ax.plot(gt[0, i], gt[0, j], "o", color="k", ms=4)
+        ax.set_xlabel(f"{'xyz'[i]} [m]")
+        ax.set_ylabel(f"{'xyz'[j]} [m]")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    for c, color in zip(range(3), ("tab:blue", "tab:green", "tab:orange"), strict=True):
+        axes[2].plot(t, gt[:, c], "-", color=color, lw=1.2, label=f"{'xyz'[c]} {labels[0]}")
+        axes[2].plot(t, est[:, c], "--", color=color, lw=1.0, label=f"{'xyz'[c]} {labels[1]}")
+    axes[2].set_xlabel(t_label)
+    axes[2].set_ylabel("position [m]")
+    axes[2].grid(alpha=0.3)
+    axes[2].legend(fontsize=6, ncol=2)
+    drift = float(np.linalg.norm(gt[-1] - est[-1]))
+    fig.suptitle((title + ": " if title else "") + f"trajectory, final position difference {drift:.3g} m",
+                 fontsize=9)
+    fig.tight_layout()
+    return save_figure_png(fig, path)
