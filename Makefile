@@ -11,7 +11,6 @@ venv: $(STAMP)
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet torch==2.13.0
 	$(PY) -m pip install --quiet -e '.[dev]'
 	touch $(STAMP)
@@ -20,7 +19,8 @@ test: $(STAMP)
 	$(PY) -m pytest -q
 
 demo: $(STAMP)
-	$(VENV)/bin/cmax solve tests/data/davis346_sample.npz --window-ms 30 --out demo_out/davis346_flow.h5 --overwrite --figure demo_out/davis346_before_after.png
+	$(VENV)/bin/cmax solve tests/data/davis346_sample.npz --sensor-size 260 346 --window-ms 30 --jobs 2 \
+		--out demo_out/davis346_flow.h5 --overwrite --figure demo_out/davis346_before_after.png
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

@@ -164,7 +164,8 @@ class FlowResult:
 
     def extra_arrays(self) -> dict:
         """Per-window arrays beyond the dense flow (for the result file)."""
-        return dict(self.extras)
+        return {"patch_flow_px_per_s": self.patch_flow_px_per_s, "evaluations": np.int64(self.evaluations),
+                **self.extras}
 
 
 @dataclass

@@ -664,6 +664,10 @@ def evaluate_flow(data_path, gt_path, pred_path, dt: int, protocol: str | FlowPr
         sequence = sequence or sequence_name_from_path(inp.data_path)
         method = method or str(inp.pred.attrs.get("method") or inp.pred_path.stem)
         outdoor = is_outdoor(sequence)
+        try:
+            protocol.region_mask(inp.sensor_size, outdoor)
+        except ProtocolError as exc:
+            raise EvaluationError(f"protocol {protocol.name!r}: {exc}") from exc
         sec = None
         sec_info = None
         if section == "auto" and sequence in EVALUATED_SECTIONS:

@@ -185,8 +185,7 @@ def save_window_figure(path: str | os.PathLike, gt_px, pred_px, event_count, eva
         vals = ee_shown[np.isfinite(ee_shown)]
         max_ee_px = float(np.percentile(vals, 99)) if vals.size else 1.0
         max_ee_px = max_ee_px if max_ee_px > 0 else 1.0
-    cmap = plt.get_cmap("inferno").copy()
-    cmap.set_bad("black")
+    cmap = plt.get_cmap("inferno").with_extremes(bad="black")
     im = axes[3].imshow(ee_shown, cmap=cmap, vmin=0, vmax=max_ee_px, interpolation="nearest")
     vals = ee[em & np.isfinite(ee)]
     aee = f"AEE {vals.mean():.3f} px over {vals.size} px" if vals.size else "no evaluated pixel"

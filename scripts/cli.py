@@ -9,6 +9,16 @@ entry. Errors from bad input print one line ``cmax: error: ...`` and exit with s
 * an ``.npz`` with arrays t, x, y, p: consecutive windows of ``--window-ms`` (default 30) or of
   ``--window-events`` events. Its sensor size comes from ``--sensor-size``, the file, or else the
   largest coordinates (reported).
+
+``cmax evaluate --data D --gt G --pred RESULT.h5 --dt 1|4 [--protocol evflownet|standard] --out DIR``
+scores a result file against MVSEC ground truth (:func:`eval.evaluate.evaluate_flow`): writes
+``DIR/metrics.json`` and ``DIR/figures/``; ``--resume`` continues an interrupted run.
+
+``cmax tables DIR [DIR ...] [--format markdown|latex] [--published] [--out FILE]`` prints the paper's
+tables from the ``metrics.json`` files under the folders (:func:`eval.tables.tables_from_dirs`).
+
+``cmax simulate SCENE --out DIR [--name N] [--duration S] [--seed K]`` writes a simulated sequence in
+MVSEC layout (:func:`eval.simulator.simulate`); ``cmax simulate --list`` lists the scenes.
 """
 
 from __future__ import annotations
@@ -25,12 +35,16 @@ from cmax.driver import DriverError, InMemorySource, run_windows, windows_by_cou
 from cmax.events import EventsError, load_npz
 from cmax.patch_flow import PatchFlowConfig, solve_patch_flow
 from cmax.result_file import ResultFileError, read_result, summarize
+from eval.evaluate import EvaluationError, evaluate_flow
 from eval.mvsec import MvsecData, MvsecFormatError
+from eval.protocols import PROTOCOLS
+from eval.tables import TableError, tables_from_dirs, write_text_atomic
 
 __all__ = ["COMMANDS", "CliError", "build_parser", "main"]
 
 _MVSEC_SUFFIXES = (".hdf5", ".h5")
-_INPUT_ERRORS = (EventsError, MvsecFormatError, DriverError, ResultFileError, OSError)
+_INPUT_ERRORS = (EventsError, MvsecFormatError, DriverError, ResultFileError, EvaluationError, TableError,
+                 OSError)
 
 
 class CliError(ValueError):
@@ -163,10 +177,138 @@ def _run_solve(args) -> int:
     return 0
 
 
+# -- evaluate -------------------------------------------------------------------------------------------
+
+def _add_evaluate(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", required=True, metavar="D", help="MVSEC *_data.hdf5 (events, frame times)")
+    p.add_argument("--gt", required=True, metavar="G",
+                   help="MVSEC *_gt.hdf5, or EV-FlowNet's *_gt_flow_dist.npz")
+    p.add_argument("--pred", required=True, metavar="RESULT.h5", help="result file (from cmax solve)")
+    p.add_argument("--dt", required=True, type=int, choices=(1, 4),
+                   help="frames per window the result was solved with")
+    p.add_argument("--protocol", choices=sorted(PROTOCOLS), default="standard",
+                   help="flow protocol (default standard: EE > 3 px outliers, full frame minus the hood; "
+                        "evflownet: EV-FlowNet's script)")
+    p.add_argument("--out", required=True, metavar="DIR", help="folder for metrics.json and figures/")
+    p.add_argument("--resume", action="store_true", help="reuse the finished windows of an earlier run")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--method", default=None, metavar="NAME",
+                   help="row label in tables (default: the result's method attribute)")
+    p.add_argument("--sequence", default=None, metavar="NAME",
+                   help="sequence name (default from the data file name, X_data.hdf5 -> X)")
+    p.add_argument("--figures", type=int, default=3, metavar="N", help="example windows drawn (default 3)")
+    p.add_argument("--all-windows", action="store_true",
+                   help="score every window, not only the sequence's evaluated section")
+    p.add_argument("--no-name-check", action="store_true",
+                   help="accept data, GT and result whose file names give different sequences")
+
+
+def _fmt(value, digits: int) -> str:
+    return "n/a" if value is None else f"{value:.{digits}f}"
+
+
+def _run_evaluate(args) -> int:
+    if args.figures < 0:
+        raise CliError(f"--figures must be >= 0, got {args.figures}")
+    m = evaluate_flow(args.data, args.gt, args.pred, args.dt, args.protocol, args.out, method=args.method,
+                      sequence=args.sequence, resume=args.resume, progress=not args.no_progress,
+                      section="all" if args.all_windows else "auto", figures=args.figures,
+                      check_names=not args.no_name_check)
+    head = f"cmax evaluate: {m['method']} on {m['sequence']}, dt = {m['dt']}, protocol {m['protocol']['name']}"
+    s = m.get("sequence_metrics")
+    rc = 0
+    if s is not None:
+        counts = {k: v for k, v in s["status_counts"].items() if k != "ok"}
+        flagged = ", ".join(f"{k}: {v}" for k, v in sorted(counts.items()))
+        print(f"{head}: AEE {s['aee']:.3f} px, {s['outlier_pct']:.2f} % outliers over {s['n_windows']} of "
+              f"{s['n_windows_total']} windows" + (f" (flagged: {flagged})" if flagged else ""))
+    else:
+        counts = m["flow_not_evaluated"]["status_counts"]
+        print(f"{head}: no window could be scored ("
+              + ", ".join(f"{k}: {v}" for k, v in sorted(counts.items())) + ")")
+        rc = 1
+    if "egomotion" in m:
+        e = m["egomotion"]
+        print(f"  egomotion: ARPE {_fmt(e.get('arpe_deg'), 3)} deg, ARRE {_fmt(e.get('arre_rad'), 5)} rad "
+              f"({e.get('arre_norm')} norm) over {e['n_windows']} windows")
+    if "depth" in m:
+        print("  depth error: " + ", ".join(f"{c} m: {_fmt(v, 3)} m" for c, v in m["depth"].items()))
+    print(f"  -> {m['path']}" + (f" (+ {len(m['figures'])} figures)" if m["figures"] else ""))
+    return rc
+
+
+# -- tables ---------------------------------------------------------------------------------------------
+
+def _add_tables(p: argparse.ArgumentParser) -> None:
+    p.add_argument("dirs", nargs="+", metavar="DIR", help="folders holding metrics.json files (searched "
+                   "recursively), or metrics.json files")
+    p.add_argument("--format", choices=("markdown", "latex"), default="markdown", help="default markdown")
+    p.add_argument("--published", action="store_true", help="add the published reference rows")
+    p.add_argument("--out", default=None, metavar="FILE", help="also write the tables to FILE")
+    p.add_argument("--allow-mixed-protocols", action="store_true",
+                   help="tabulate results evaluated under different protocols")
+
+
+def _run_tables(args) -> int:
+    text = tables_from_dirs(args.dirs, args.format, args.published,
+                            allow_mixed_protocols=args.allow_mixed_protocols)
+    print(text, end="" if text.endswith("\n") else "\n")
+    if args.out is not None:
+        print(f"cmax tables: -> {write_text_atomic(args.out, text)}", file=sys.stderr)
+    return 0
+
+
+# -- simulate -------------------------------------------------------------------------------------------
+
+def _add_simulate(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scene", metavar="SCENE", nargs="?", help="scene name (cmax simulate --list)")
+    p.add_argument("--out", default=None, metavar="DIR", help="output folder (NAME_data.hdf5, NAME_gt.hdf5, "
+                   "NAME_calib/)")
+    p.add_argument("--name", default=None, metavar="N", help="sequence name (default sim_<scene>_s<seed>)")
+    p.add_argument("--duration", type=float, default=4.0, metavar="S", help="seconds (default 4)")
+    p.add_argument("--seed", type=int, default=0, metavar="K", help="random seed (default 0)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--list", action="store_true", help="list the scenes and exit")
+
+
+def _run_simulate(args) -> int:
+    from eval.simulator import list_scenes, simulate
+
+    scenes = list(list_scenes())
+    if args.list:
+        print("\n".join(scenes))
+        return 0
+    if args.scene is None:
+        raise CliError(f"SCENE is required; choose one of {scenes}")
+    if args.scene not in scenes:
+        raise CliError(f"unknown scene {args.scene!r}; choose one of {scenes}")
+    if args.out is None:
+        raise CliError("--out DIR is required")
+    if not (math.isfinite(args.duration) and args.duration > 0):
+        raise CliError(f"--duration must be a positive number of seconds, got {args.duration}")
+    if args.seed < 0:
+        raise CliError(f"--seed must be >= 0, got {args.seed}")
+    if args.name is not None and (not args.name or "/" in args.name or args.name.startswith(".")):
+        raise CliError(f"--name must be a plain file name prefix, got {args.name!r}")
+    paths = simulate(args.scene, args.out, name=args.name, duration_s=float(args.duration), seed=int(args.seed),
+                     progress=not args.no_progress)
+    counts = paths.get("num_events", {})
+    print(f"cmax simulate: {args.scene}, {args.duration:g} s, seed {args.seed}: "
+          + ", ".join(f"{side} {n} events" for side, n in counts.items()))
+    for key in ("data", "gt", "calib_dir"):
+        if key in paths:
+            print(f"  {key}: {paths[key]}")
+    return 0
+
+
 # -- the command table ------------------------------------------------------------------------------------
 
 COMMANDS = [
     ("solve", "per-patch optical flow on every window of an event file", _add_solve, _run_solve),
+    ("evaluate", "score a result file against MVSEC ground truth (metrics.json, figures)", _add_evaluate,
+     _run_evaluate),
+    ("tables", "the paper's result tables from evaluation folders", _add_tables, _run_tables),
+    ("simulate", "simulate a scene with exact ground truth, in MVSEC layout", _add_simulate, _run_simulate),
 ]
 """``(name, one-line help, add_arguments(parser), run(args) -> exit status)`` of each subcommand."""
 

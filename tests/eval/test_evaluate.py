@@ -1,0 +1,442 @@
+"""Evaluation runner: known-flow sequences (AEE, outliers, aggregation), input checks, flagged windows,
+resume, metrics.json for the tables, figures, the depth and egomotion hooks."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+import eval.evaluate as ev_mod
+from cmax.result_file import SolveResult, write_result
+from eval.evaluate import EvaluationError, evaluate_flow, match_frame_windows, sequence_name_from_path
+from eval.mvsec import MvsecData, write_mvsec_data
+from eval.mvsec_gt import write_mvsec_gt
+from eval.protocols import EvaluatedSection, get_protocol
+from eval.tables import load_results
+
+H, W = 30, 40
+V = np.array([60.0, -30.0])  # GT flow, px/s
+T_START = 1000.0
+OMEGA = np.array([0.0, 0.0, 0.8])  # camera angular velocity (world z), rad/s
+VEL = np.array([0.3, 0.1, 0.2])  # camera linear velocity (world), m/s
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+def gt_pose(t):
+    """T_world_cam(t): rotation exp(OMEGA t), position VEL t (t relative to T_START)."""
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(OMEGA * (t - T_START)).as_matrix()
+    T[:3, 3] = VEL * (t - T_START)
+    return T
+
+
+def make_sequence(tmp_path, name="seq", frames=17, size=(H, W), gt_shift=0.0, gt_span=None, event_gap=None,
+                  seed=0, depth_m=5.0):
+    """Tiny MVSEC-layout data + GT with constant GT flow V [px/s] everywhere.
+
+    Frames at about 32 Hz (jittered), GT at 20 Hz covering all frames (or ``gt_span`` = (t0, t1) seconds
+    after T_START), events uniform in time and pixels (none inside ``event_gap`` = (t0, t1) if given).
+    """
+    rng = np.random.default_rng(seed)
+    h, w = size
+    frame_ts = T_START + 0.02 + np.arange(frames) * 0.03125 + rng.uniform(-0.002, 0.002, frames)
+    t_end = frame_ts[-1] + 0.02
+    n = 6000
+    t = np.sort(rng.uniform(T_START, t_end, n))
+    if event_gap is not None:
+        t = t[(t < T_START + event_gap[0]) | (t >= T_START + event_gap[1])]
+    x = rng.integers(0, w, t.size).astype(np.float64)
+    y = rng.integers(0, h, t.size).astype(np.float64)
+    p = np.where(rng.random(t.size) < 0.5, -1.0, 1.0)
+    events = np.stack([x, y, t, p], axis=1)
+    data = write_mvsec_data(tmp_path / f"{name}_data.hdf5",
+                            {"left": {"events": events, "image_raw": np.zeros((frames, h, w), np.uint8),
+                                      "image_raw_ts": frame_ts}})
+    if gt_span is None:
+        gt_ts = np.arange(T_START, t_end + 0.1, 0.05) + gt_shift
+    else:
+        gt_ts = np.arange(T_START + gt_span[0], T_START + gt_span[1] + 1e-9, 0.05) + gt_shift
+    flow = np.empty((gt_ts.size, 2, h, w))
+    flow[:, 0] = V[0] * 0.05
+    flow[:, 1] = V[1] * 0.05
+    poses = np.stack([gt_pose(s - gt_shift) for s in gt_ts])
+    gt = write_mvsec_gt(tmp_path / f"{name}_gt.hdf5", depth_image_rect=np.full((gt_ts.size, h, w), depth_m),
+                        depth_image_rect_ts=gt_ts, pose=poses, pose_ts=gt_ts, flow_dist=flow,
+                        flow_dist_ts=gt_ts)
+    return {"data": data, "gt": gt, "events": events, "frame_ts": frame_ts, "gt_ts": gt_ts}
+
+
+def make_pred(path, data_path, dt, flow_fn, status=None, extras=None, attrs=None, windows=None,
+              size=(H, W)):
+    """Result file over the data's frame windows for dt; ``flow_fn(k, t0, t1)`` -> (2,) or (2, H, W) px/s."""
+    if windows is None:
+        with MvsecData(data_path) as d:
+            windows = d.frame_windows(dt)
+    k = len(windows)
+    flow = np.zeros((k, 2, *size), np.float32)
+    for i, (t0, t1, *_rest) in enumerate(windows):
+        f = np.asarray(flow_fn(i, t0, t1), dtype=np.float64)
+        flow[i] = f.reshape(2, 1, 1) if f.shape == (2,) else f
+    e0 = np.array([w[2] if len(w) > 2 else -1 for w in windows], np.int64)
+    e1 = np.array([w[3] if len(w) > 3 else -1 for w in windows], np.int64)
+    res = SolveResult(
+        np.array([w[0] for w in windows]), np.array([w[1] for w in windows]), flow,
+        np.ones(k), np.full(k, 0.5), np.zeros(k), np.zeros(k, np.int64), e1 - e0,
+        tuple(status or ["ok"] * k), size, e0, e1, extras or {}, attrs or {"method": "toy"})
+    return write_result(path, res)
+
+
+def count_pixels(events, t0, t1, size=(H, W)):
+    """Distinct pixels with events t0 <= t < t1 (naive reference)."""
+    sel = (events[:, 2] >= t0) & (events[:, 2] < t1)
+    return len({(int(y), int(x)) for x, y in events[sel][:, :2]})
+
+
+@pytest.fixture
+def seq(tmp_path):
+    return make_sequence(tmp_path)
+
+
+def run(seq, pred, out, dt=1, **kw):
+    kw.setdefault("progress", False)
+    kw.setdefault("figures", 0)
+    return evaluate_flow(seq["data"], seq["gt"], pred, dt, out_dir=out, **kw)
+
+
+# ------------------------------------------------------------------------------------- known flows
+
+def test_exact_prediction_dt1_scaled_gt(seq, tmp_path):
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V)
+    m = run(seq, pred, tmp_path / "out")
+    wins = m["windows"]
+    assert len(wins) == 16 and all(r["status"] == "ok" for r in wins)
+    for r in wins:
+        assert r["aee"] < 1e-4 and r["outlier_pct"] == 0.0
+        # dt=1 windows (31 ms) are shorter than the GT interval (50 ms): GT is scaled, every pixel valid
+        assert r["n_pixels"] == count_pixels(seq["events"], r["t0_s"], r["t1_s"])
+    assert m["sequence_metrics"]["aee"] < 1e-4 and m["sequence_metrics"]["outlier_pct"] == 0.0
+    assert m["sequence_metrics"]["n_windows"] == 16
+    assert m["method"] == "toy" and m["sequence"] == "seq" and m["dt"] == 1
+    assert m["protocol"] == get_protocol("standard").to_dict()
+
+
+def test_offset_prediction_gives_known_aee_dt4_chained(seq, tmp_path):
+    # (1, 0) px over each window; dt=4 (125 ms) chains GT intervals
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 4, lambda k, t0, t1: V + np.array([1.0, 0.0]) / (t1 - t0))
+    m = run(seq, pred, tmp_path / "out", dt=4)
+    s = m["sequence_metrics"]
+    assert s["aee"] == pytest.approx(1.0, abs=1e-3)
+    assert s["outlier_pct"] == 0.0
+    for r in m["windows"]:
+        # chained: pixels whose track leaves the frame are dropped; the remaining ones have events
+        assert 0 < r["n_pixels"] < count_pixels(seq["events"], r["t0_s"], r["t1_s"])
+    pred4 = make_pred(tmp_path / "p4.h5", seq["data"], 4, lambda k, t0, t1: V + np.array([0, 4.0]) / (t1 - t0))
+    m4 = run(seq, pred4, tmp_path / "out4", dt=4)
+    assert m4["sequence_metrics"]["aee"] == pytest.approx(4.0, abs=1e-3)
+    assert m4["sequence_metrics"]["outlier_pct"] == 100.0
+
+
+def test_sequence_figure_is_mean_of_window_means(seq, tmp_path):
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1,
+                     lambda k, t0, t1: V + np.array([0.5 * (k + 1), 0.0]) / (t1 - t0))
+    with pytest.raises(EvaluationError, match="does not fit a 30x40 frame"):
+        run(seq, pred, tmp_path / "out", protocol="evflownet")  # its 256 x 256 crop
+    m = run(seq, pred, tmp_path / "out", protocol=get_protocol("evflownet", crop=None, hood_row=None))
+    wins = m["windows"]
+    per = np.array([r["aee"] for r in wins])
+    np.testing.assert_allclose(per, 0.5 * (np.arange(16) + 1), atol=1e-3)
+    n = np.array([r["n_pixels"] for r in wins])
+    assert m["sequence_metrics"]["aee"] == pytest.approx(per.mean(), rel=1e-12)
+    assert abs(per.mean() - (per * n).sum() / n.sum()) > 1e-3  # pooling would differ
+    # evflownet outliers: 1 - share(EE < 3) with eps; windows with offset >= 3 px are all outliers
+    out = np.array([r["outlier_pct"] for r in wins])
+    assert np.all(out[:5] < 1e-3) and np.all(out[5:] > 99.99)
+    assert m["protocol"]["name"] == "evflownet"
+
+
+def test_protocol_crop_limits_pixels(tmp_path):
+    seq = make_sequence(tmp_path, size=(260, 346), frames=5)
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V, size=(260, 346))
+    std = run(seq, pred, tmp_path / "a", protocol="standard")
+    evf = run(seq, pred, tmp_path / "b", protocol="evflownet")
+    for a, b in zip(std["windows"], evf["windows"], strict=True):
+        ev = seq["events"]
+        sel = (ev[:, 2] >= a["t0_s"]) & (ev[:, 2] < a["t1_s"])
+        xs, ys = ev[sel, 0], ev[sel, 1]
+        inside = (xs >= 45) & (xs < 301) & (ys >= 2) & (ys < 258)
+        assert b["n_pixels"] == len(set(zip(xs[inside], ys[inside], strict=True)))
+        assert a["n_pixels"] == len(set(zip(xs, ys, strict=True)))
+
+
+# ------------------------------------------------------------------------------------- bad input
+
+def test_dt_mismatch_is_reported(seq, tmp_path):
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V)
+    with pytest.raises(EvaluationError, match=r"do not match .* dt = 4.*looks like dt = 1"):
+        run(seq, pred, tmp_path / "out", dt=4)
+    assert not (tmp_path / "out" / "metrics.json").exists()
+    # windows that are not frame windows at all (e.g. solved on fixed 30 ms windows)
+    t = seq["frame_ts"][0] + 0.03 * np.arange(6)
+    odd = make_pred(tmp_path / "odd.h5", seq["data"], 1, lambda k, t0, t1: V,
+                    windows=[(a, b) for a, b in zip(t[:-1], t[1:], strict=True)])
+    with pytest.raises(EvaluationError, match="starts at no grayscale frame time"):
+        run(seq, odd, tmp_path / "out")
+    attr = make_pred(tmp_path / "attr.h5", seq["data"], 1, lambda k, t0, t1: V, attrs={"dt_frames": 4})
+    with pytest.raises(EvaluationError, match="dt_frames"):
+        run(seq, attr, tmp_path / "out")
+
+
+def test_match_frame_windows_hand_case():
+    ts = np.array([0.0, 1.0, 2.0, 3.0, 4.0])
+    frames, problems = match_frame_windows(ts, [0.0, 1.0, 2.5], [1.0, 3.0, 3.0], 1)
+    assert frames.tolist() == [0, 1, -1]
+    assert len(problems) == 2 and "dt = 2" in problems[0] and "no grayscale frame" in problems[1]
+
+
+def test_resolution_mismatch(tmp_path):
+    a = make_sequence(tmp_path / "a")
+    b = make_sequence(tmp_path / "b", size=(H + 2, W))
+    pred = make_pred(tmp_path / "p.h5", a["data"], 1, lambda k, t0, t1: V)
+    with pytest.raises(EvaluationError, match=r"resolution mismatch.*data 30x40, GT 32x40"):
+        evaluate_flow(a["data"], b["gt"], pred, 1, out_dir=tmp_path / "out", progress=False)
+    pred_big = make_pred(tmp_path / "pb.h5", a["data"], 1, lambda k, t0, t1: V, size=(H, W + 1))
+    with pytest.raises(EvaluationError, match="prediction 30x41"):
+        run(a, pred_big, tmp_path / "out")
+
+
+def test_different_sequences(tmp_path):
+    a = make_sequence(tmp_path / "a")
+    far = make_sequence(tmp_path / "far", gt_shift=500.0)
+    pred = make_pred(tmp_path / "p.h5", a["data"], 1, lambda k, t0, t1: V)
+    with pytest.raises(EvaluationError, match="do not overlap"):
+        evaluate_flow(a["data"], far["gt"], pred, 1, out_dir=tmp_path / "o", progress=False)
+    other = make_sequence(tmp_path / "b", name="other")
+    with pytest.raises(EvaluationError, match="different sequences: data 'seq', GT 'other'"):
+        evaluate_flow(a["data"], other["gt"], pred, 1, out_dir=tmp_path / "o", progress=False)
+    m = evaluate_flow(a["data"], other["gt"], pred, 1, out_dir=tmp_path / "o", progress=False,
+                      check_names=False, figures=0)
+    assert m["sequence_metrics"]["aee"] < 1e-4
+    src = make_pred(tmp_path / "s.h5", a["data"], 1, lambda k, t0, t1: V,
+                    attrs={"source_file": "/x/indoor_flying1_data.hdf5"})
+    with pytest.raises(EvaluationError, match="source_file"):
+        run(a, src, tmp_path / "o")
+
+
+def test_missing_files_and_keys(seq, tmp_path):
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V)
+    with pytest.raises(EvaluationError, match="GT file not found"):
+        evaluate_flow(seq["data"], tmp_path / "nope_gt.hdf5", pred, 1, out_dir=tmp_path / "o")
+    with pytest.raises(EvaluationError, match="prediction file not found"):
+        evaluate_flow(seq["data"], seq["gt"], tmp_path / "nope.h5", 1, out_dir=tmp_path / "o")
+    nofr = write_mvsec_data(tmp_path / "seq_data.hdf5", {"left": {"events": seq["events"],
+                                                                  "sensor_size": (H, W)}})
+    with pytest.raises(EvaluationError, match="image_raw_ts: missing key"):
+        evaluate_flow(nofr, seq["gt"], pred, 1, out_dir=tmp_path / "o")
+    with pytest.raises(EvaluationError, match="unknown flow protocol"):
+        run(seq, pred, tmp_path / "o", protocol="nope")
+
+
+# ------------------------------------------------------------------------------------- flagged windows
+
+def test_flagged_windows(tmp_path):
+    # GT covers 0.10 .. 0.45 s only; no events in 0.30 .. 0.37 s; window 0 not solved
+    seq = make_sequence(tmp_path, gt_span=(0.10, 0.45), event_gap=(0.30, 0.37))
+    with MvsecData(seq["data"]) as d:
+        windows = d.frame_windows(1)
+    status = ["too_few_events"] + ["ok"] * (len(windows) - 1)
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V, status=status)
+    m = run(seq, pred, tmp_path / "out")
+    st = [r["status"] for r in m["windows"]]
+    assert st[0] == "pred_not_ok: too_few_events"
+    gt0, gt1 = seq["gt_ts"][0], seq["gt_ts"][-1]
+    for (t0, t1, e0, e1), s in zip(windows[1:], st[1:], strict=True):
+        if t0 < gt0 or t0 >= gt1 or (t1 - t0 >= 0.05 and t1 > gt1):
+            assert s.startswith("outside_gt"), (t0, s)
+        elif e1 == e0:
+            assert s == "empty_window"
+        else:
+            assert s == "ok"
+    counts = m["sequence_metrics"]["status_counts"]
+    assert counts["ok"] == st.count("ok") >= 3 and counts["outside_gt"] >= 2 and counts["empty_window"] >= 1
+    assert m["sequence_metrics"]["n_windows"] == st.count("ok")
+    assert m["sequence_metrics"]["n_windows_total"] == len(st)
+
+
+def test_nothing_evaluated_writes_no_flow_row(tmp_path):
+    seq = make_sequence(tmp_path)
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V, status=["solver_failed"] * 16)
+    m = run(seq, pred, tmp_path / "out")
+    assert "sequence_metrics" not in m and m["flow_not_evaluated"]["status_counts"] == {"pred_not_ok": 16}
+
+
+def test_nonfinite_prediction_is_flagged(seq, tmp_path):
+    def flow(k, t0, t1):
+        return np.array([np.nan, 0.0]) if k == 3 else V
+
+    m = run(seq, make_pred(tmp_path / "p.h5", seq["data"], 1, flow), tmp_path / "out")
+    assert m["windows"][3]["status"].startswith("pred_nonfinite")
+    assert m["sequence_metrics"]["n_windows"] == 15
+
+
+def test_evaluated_section_restricts_windows(seq, tmp_path, monkeypatch):
+    monkeypatch.setitem(ev_mod.EVALUATED_SECTIONS, "seq", EvaluatedSection("seq", "gt_frames", 2, 6))
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V)
+    m = run(seq, pred, tmp_path / "out")
+    lo, hi = seq["gt_ts"][2], seq["gt_ts"][6]
+    for r in m["windows"]:
+        inside = lo <= r["t0_s"] and r["t1_s"] <= hi
+        assert (r["status"] == "ok") == inside
+        assert (r["status"] == "outside_section") == (not inside)
+    assert m["section"]["t_start_s"] == lo and m["section"]["t_end_s"] == hi
+    m_all = run(seq, pred, tmp_path / "out2", section="all")
+    assert m_all["sequence_metrics"]["n_windows"] == 16
+
+
+# ------------------------------------------------------------------------------------- resume, output
+
+def test_resume_skips_finished_windows(seq, tmp_path, monkeypatch):
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1,
+                     lambda k, t0, t1: V + np.array([0.1 * k, 0.0]) / (t1 - t0))
+    out = tmp_path / "out"
+    real = ev_mod._evaluate_window
+    calls = []
+
+    def interrupted(inp, k, *a):
+        if len(calls) == 5:
+            raise KeyboardInterrupt
+        calls.append(k)
+        return real(inp, k, *a)
+
+    monkeypatch.setattr(ev_mod, "_evaluate_window", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        run(seq, pred, out)
+    assert not (out / "metrics.json").exists()  # nothing half-written
+    calls.clear()
+    monkeypatch.setattr(ev_mod, "_evaluate_window", lambda inp, k, *a: calls.append(k) or real(inp, k, *a))
+    m = run(seq, pred, out, resume=True)
+    assert calls == list(range(5, 16))  # only the unfinished windows
+    ref = run(seq, pred, tmp_path / "ref")
+    assert m["sequence_metrics"] == ref["sequence_metrics"]
+    assert [r["aee"] for r in m["windows"]] == [r["aee"] for r in ref["windows"]]
+    calls.clear()
+    run(seq, pred, out, resume=True)
+    assert calls == []
+    with pytest.raises(EvaluationError, match="cannot resume.*protocol"):
+        run(seq, pred, out, resume=True, protocol=get_protocol("standard", outlier_px=2.0))
+    calls.clear()
+    run(seq, pred, out)  # without resume: everything again
+    assert calls == list(range(16))
+
+
+def test_resume_tolerates_a_cut_line(seq, tmp_path):
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V)
+    out = tmp_path / "out"
+    run(seq, pred, out)
+    parts = out / ev_mod.PARTS_DIR / "windows.jsonl"
+    lines = parts.read_text().splitlines()
+    parts.write_text("\n".join(lines[:4]) + "\n" + lines[4][:10])
+    m = run(seq, pred, out, resume=True)
+    assert m["sequence_metrics"]["n_windows"] == 16
+
+
+def test_metrics_json_reads_into_tables(seq, tmp_path):
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V + np.array([1.0, 0]) / (t1 - t0))
+    m = run(seq, pred, tmp_path / "out", method="mine", sequence="indoor_flying2", section="all")
+    text = (tmp_path / "out" / "metrics.json").read_text()
+    assert "NaN" not in text
+    data = json.loads(text)
+    assert data["sequence_metrics"]["aee"] == m["sequence_metrics"]["aee"]
+    res = load_results([tmp_path / "out"])
+    row = res.flow[0]
+    assert row.method == "mine" and row.protocol == "standard"
+    aee, out = row.results[("indoor_flying2", 1)]
+    assert aee == pytest.approx(1.0, abs=1e-3) and out == 0.0
+
+
+def test_outdoor_sequence_drops_hood(tmp_path):
+    seq = make_sequence(tmp_path, name="outdoor_x", size=(260, 346), frames=4)
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V, size=(260, 346))
+    m = run(seq, pred, tmp_path / "out")
+    assert m["outdoor"] is True
+    ev = seq["events"]
+    for r in m["windows"]:
+        sel = (ev[:, 2] >= r["t0_s"]) & (ev[:, 2] < r["t1_s"]) & (ev[:, 1] < 193)
+        assert r["n_pixels"] == len(set(zip(ev[sel, 0], ev[sel, 1], strict=True)))
+
+
+def test_figures_written(seq, tmp_path):
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V * 0.8)
+    m = run(seq, pred, tmp_path / "out", figures=2)
+    assert m["figures"] == ["figures/window_00000.png", "figures/window_00015.png"]
+    for rel in m["figures"]:
+        assert (tmp_path / "out" / rel).read_bytes()[:8] == PNG
+
+
+# ------------------------------------------------------------------------------------- depth, egomotion
+
+def body_velocities(windows):
+    """Per window: camera-frame angular and linear velocity of gt_pose (exact relative motion)."""
+    w = np.tile(OMEGA, (len(windows), 1))  # rotation about z: body rate = world rate
+    v = np.stack([Rotation.from_rotvec(OMEGA * (t0 - T_START)).as_matrix().T @ VEL for t0, *_ in windows])
+    return w, v
+
+
+def test_egomotion_hook(seq, tmp_path):
+    with MvsecData(seq["data"]) as d:
+        windows = d.frame_windows(1)
+    w, v = body_velocities(windows)
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V,
+                     extras={"angular_velocity_rad_per_s": w, "linear_velocity": v * 3.0})
+    m = run(seq, pred, tmp_path / "out", figures=1)
+    e = m["egomotion"]
+    assert e["arre_rad"] < 1e-6 and e["arpe_deg"] < 1e-4 and e["arre_norm"] == "angle"
+    assert e["n_windows"] == 16
+    assert "figures/trajectory.png" in m["figures"]
+    assert (tmp_path / "out" / "figures" / "trajectory.png").read_bytes()[:8] == PNG
+    # doubled rotation rate: ARRE = mean |omega| (t1 - t0)
+    pred2 = make_pred(tmp_path / "p2.h5", seq["data"], 1, lambda k, t0, t1: V,
+                      extras={"angular_velocity_rad_per_s": 2 * w, "linear_velocity": v})
+    e2 = run(seq, pred2, tmp_path / "out2")["egomotion"]
+    durations = np.array([t1 - t0 for t0, t1, *_ in windows])
+    assert e2["arre_rad"] == pytest.approx(np.linalg.norm(OMEGA) * durations.mean(), rel=1e-6)
+    res = load_results([tmp_path / "out2"])
+    assert res.egomotion[0].results["seq"][1] == pytest.approx(e2["arre_rad"])
+    # rotation only: no ARPE, so no egomotion row
+    pred3 = make_pred(tmp_path / "p3.h5", seq["data"], 1, lambda k, t0, t1: V,
+                      extras={"angular_velocity_rad_per_s": w})
+    m3 = run(seq, pred3, tmp_path / "out3")
+    assert "egomotion" not in m3 and m3["rotation"]["arre_rad"] < 1e-6
+
+
+def test_depth_hook(seq, tmp_path):
+    k = 16
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V,
+                     extras={"depth_m": np.full((k, H, W), 5.5, np.float32)})
+    m = run(seq, pred, tmp_path / "out")
+    assert m["depth"] == {"10": pytest.approx(0.5), "20": pytest.approx(0.5), "30": pytest.approx(0.5)}
+    inv = make_pred(tmp_path / "i.h5", seq["data"], 1, lambda k, t0, t1: V,
+                    extras={"inverse_depth": np.full((k, H, W), 0.25, np.float32)})
+    m2 = run(seq, inv, tmp_path / "out2")
+    assert m2["depth"]["10"] == pytest.approx(1.0)
+    assert load_results([tmp_path / "out2"]).depth[0].results["seq"][10] == pytest.approx(1.0)
+
+
+def test_sequence_names():
+    assert sequence_name_from_path("/a/outdoor_day1_data.hdf5") == "outdoor_day1"
+    assert sequence_name_from_path("indoor_flying1_gt.hdf5") == "indoor_flying1"
+    assert sequence_name_from_path("x/indoor_flying1_gt_flow_dist.npz") == "indoor_flying1"
+    assert sequence_name_from_path("plain.h5") == "plain"
+
+
+def test_evflownet_npz_gt(seq, tmp_path):
+    ts = seq["gt_ts"]
+    x = np.full((ts.size, H, W), V[0] * 0.05)
+    y = np.full((ts.size, H, W), V[1] * 0.05)
+    npz = tmp_path / "seq_gt_flow_dist.npz"
+    np.savez(npz, timestamps=ts, x_flow_dist=x, y_flow_dist=y)
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V + np.array([0, 2.0]) / (t1 - t0))
+    m = evaluate_flow(seq["data"], npz, pred, 1, out_dir=tmp_path / "out", progress=False, figures=0)
+    assert m["sequence_metrics"]["aee"] == pytest.approx(2.0, abs=1e-3)
