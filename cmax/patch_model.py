@@ -15,6 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 __all__ = ["MODELS", "PatchGrid", "PatchSampler"]
 
@@ -89,6 +90,31 @@ class PatchGrid:
         return np.stack([u, v]).reshape(2, gh, gw)
 
 
+@njit(cache=True)
+def _gather(idx, wts, p0, p1):
+    n, k = idx.shape
+    u = np.zeros(n)
+    v = np.zeros(n)
+    for i in range(n):
+        for j in range(k):
+            q = idx[i, j]
+            u[i] += wts[i, j] * p0[q]
+            v[i] += wts[i, j] * p1[q]
+    return u, v
+
+
+@njit(cache=True)
+def _scatter(idx, wts, gu, gv, num_patches):
+    out = np.zeros((2, num_patches))
+    n, k = idx.shape
+    for i in range(n):
+        for j in range(k):
+            q = idx[i, j]
+            out[0, q] += wts[i, j] * gu[i]
+            out[1, q] += wts[i, j] * gv[i]
+    return out
+
+
 @dataclass(frozen=True)
 class PatchSampler:
     """Sparse linear map: per-point flow = sum_k wts[:, k] * params[:, idx[:, k]]."""
@@ -98,18 +124,11 @@ class PatchSampler:
     num_patches: int
 
     def flow(self, params: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        p = np.asarray(params, dtype=np.float64).reshape(2, self.num_patches)
-        if self.idx.shape[1] == 1:
-            i = self.idx[:, 0]
-            return p[0, i], p[1, i]
-        return (p[0, self.idx] * self.wts).sum(axis=1), (p[1, self.idx] * self.wts).sum(axis=1)
+        """Per-point flow (u, v) of the (2, gh, gw) parameters."""
+        p = np.ascontiguousarray(params, dtype=np.float64).reshape(2, self.num_patches)
+        return _gather(self.idx, self.wts, p[0], p[1])
 
     def vjp(self, grad_u: np.ndarray, grad_v: np.ndarray) -> np.ndarray:
         """Gradient with respect to the (2, num_patches) parameters of sum(gu * u + gv * v)."""
-        n = self.num_patches
-        if self.idx.shape[1] == 1:
-            i = self.idx[:, 0]
-            return np.stack([np.bincount(i, grad_u, n), np.bincount(i, grad_v, n)])
-        flat = self.idx.ravel()
-        return np.stack([np.bincount(flat, (self.wts * grad_u[:, None]).ravel(), n),
-                         np.bincount(flat, (self.wts * grad_v[:, None]).ravel(), n)])
+        return _scatter(self.idx, self.wts, np.ascontiguousarray(grad_u, dtype=np.float64),
+                        np.ascontiguousarray(grad_v, dtype=np.float64), self.num_patches)

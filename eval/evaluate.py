@@ -674,7 +674,8 @@ def evaluate_flow(data_path, gt_path, pred_path, dt: int, protocol: str | FlowPr
             try:
                 sec = section_time_range(sequence, first_event_t_s=inp.first_event_t, gt_ts=inp.gt_ts)
             except ProtocolError as exc:
-                raise EvaluationError(f"{inp.gt_path}: {exc}") from exc
+                raise EvaluationError(f"{inp.gt_path}: {exc} (evaluate every window with section='all', "
+                                      "cmax evaluate --all-windows)") from exc
             s = EVALUATED_SECTIONS[sequence]
             sec_info = {"kind": s.kind, "start": s.start, "stop": s.stop, "t_start_s": sec[0],
                         "t_end_s": sec[1]}

@@ -15,7 +15,8 @@ scores a result file against MVSEC ground truth (:func:`eval.evaluate.evaluate_f
 ``DIR/metrics.json`` and ``DIR/figures/``; ``--resume`` continues an interrupted run.
 
 ``cmax tables DIR [DIR ...] [--format markdown|latex] [--published] [--out FILE]`` prints the paper's
-tables from the ``metrics.json`` files under the folders (:func:`eval.tables.tables_from_dirs`).
+tables from the ``metrics.json`` files under the folders (:func:`eval.tables.tables_from_dirs`);
+``--sequences SEQ ...`` makes the flow table's columns other sequences (simulated ones, say).
 
 ``cmax simulate SCENE --out DIR [--name N] [--duration S] [--seed K]`` writes a simulated sequence in
 MVSEC layout (:func:`eval.simulator.simulate`); ``cmax simulate --list`` lists the scenes.
@@ -38,7 +39,7 @@ from cmax.result_file import ResultFileError, read_result, summarize
 from eval.evaluate import EvaluationError, evaluate_flow
 from eval.mvsec import MvsecData, MvsecFormatError
 from eval.protocols import PROTOCOLS
-from eval.tables import TableError, tables_from_dirs, write_text_atomic
+from eval.tables import FLOW_SEQUENCES, TableError, flow_table, load_results, tables_from_dirs, write_text_atomic
 
 __all__ = ["COMMANDS", "CliError", "build_parser", "main"]
 
@@ -247,11 +248,22 @@ def _add_tables(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default=None, metavar="FILE", help="also write the tables to FILE")
     p.add_argument("--allow-mixed-protocols", action="store_true",
                    help="tabulate results evaluated under different protocols")
+    p.add_argument("--sequences", nargs="+", default=None, metavar="SEQ",
+                   help="flow table columns instead of the paper's four (e.g. simulated sequences); "
+                        "prints the flow table only")
 
 
 def _run_tables(args) -> int:
-    text = tables_from_dirs(args.dirs, args.format, args.published,
-                            allow_mixed_protocols=args.allow_mixed_protocols)
+    res = load_results(args.dirs, allow_mixed_protocols=args.allow_mixed_protocols)
+    if args.sequences:
+        text = flow_table(res.flow, args.format, args.published, sequences=tuple(args.sequences))
+    else:
+        text = tables_from_dirs(args.dirs, args.format, args.published,
+                                allow_mixed_protocols=args.allow_mixed_protocols)
+        other = sorted({seq for row in res.flow for seq, _ in row.results} - set(FLOW_SEQUENCES))
+        if other:
+            print(f"cmax tables: note: flow results for {', '.join(other)} are not in the paper's columns; "
+                  "show them with --sequences", file=sys.stderr)
     print(text, end="" if text.endswith("\n") else "\n")
     if args.out is not None:
         print(f"cmax tables: -> {write_text_atomic(args.out, text)}", file=sys.stderr)

@@ -41,20 +41,17 @@ def plane_forms(scene: Scene, camera: PinholeCamera, T_world_cam: np.ndarray):
     C = R[:, 2] - cx * A - cy * B
     M = np.stack([A, B, C], axis=1)  # (3, 3): columns A, B, C
     pl = scene.planes
-    p0, eu, ev = pl[:, 0:3], pl[:, 3:6], pl[:, 6:9]
-    n = np.cross(eu, ev)
+    geo = scene.geometry()
+    n, eu, ev = geo["n"], geo["eu"], geo["ev"]
     forms = np.empty((pl.shape[0], 12))
     forms[:, 0:3] = n @ M
-    forms[:, 3] = np.einsum("ij,ij->i", n, p0 - c)
+    forms[:, 3] = geo["n_p0"] - n @ c
     forms[:, 4:7] = eu @ M
-    forms[:, 7] = np.einsum("ij,ij->i", eu, c - p0)
+    forms[:, 7] = eu @ c - geo["eu_p0"]
     forms[:, 8:11] = ev @ M
-    forms[:, 11] = np.einsum("ij,ij->i", ev, c - p0)
-    # screen bounding boxes from the projected corners
-    ab = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [1.0, 1.0]])
-    corners = (p0[:, None, :] + (ab[None, :, 0] * pl[:, 9:10])[..., None] * eu[:, None, :]
-               + (ab[None, :, 1] * pl[:, 10:11])[..., None] * ev[:, None, :])
-    Pc = np.ascontiguousarray((corners[:, [0, 1, 3, 2], :] - c) @ R)  # (P, 4, 3), polygon order
+    forms[:, 11] = ev @ c - geo["ev_p0"]
+    # screen bounding boxes from the corners (polygon order) in camera coordinates
+    Pc = np.ascontiguousarray((geo["corners"] - c) @ R)  # (P, 4, 3)
     bbox = np.empty((pl.shape[0], 4), np.int64)
     visible = np.zeros(pl.shape[0], np.bool_)
     _clip_bbox(Pc, f, cx, cy, NEAR_M, camera.width, camera.height, bbox, visible)

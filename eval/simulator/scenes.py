@@ -79,6 +79,21 @@ class Scene:
     global_flash_amp: float = 0.0
     hood_from_row: float | None = None
     hood_log: float = float(np.log(0.1))
+    _geometry: dict | None = field(default=None, repr=False, compare=False)
+
+    def geometry(self) -> dict:
+        """Cached per-plane geometry: unit normals ``n``, axes ``eu``, ``ev``, origins ``p0`` (P, 3),
+        ``n_p0``, ``eu_p0``, ``ev_p0`` (P,) dot products and ``corners`` (P, 4, 3) in polygon order."""
+        if self._geometry is None:
+            pl = self.planes
+            p0, eu, ev = pl[:, 0:3].copy(), pl[:, 3:6].copy(), pl[:, 6:9].copy()
+            n = np.cross(eu, ev)
+            su, sv = pl[:, 9:10], pl[:, 10:11]
+            corners = np.stack([p0, p0 + su * eu, p0 + su * eu + sv * ev, p0 + sv * ev], axis=1)
+            self._geometry = {"n": n, "eu": eu, "ev": ev, "p0": p0, "corners": corners,
+                              "n_p0": np.einsum("ij,ij->i", n, p0), "eu_p0": np.einsum("ij,ij->i", eu, p0),
+                              "ev_p0": np.einsum("ij,ij->i", ev, p0)}
+        return self._geometry
 
     @property
     def num_planes(self) -> int:

@@ -3,7 +3,7 @@
 Timeline (relative time ``t`` in seconds, absolute = ``t_start_s + t``):
 
 * Events: the time axis is cut into chunks of ``chunk_s``; each chunk is split into ``n`` equal render
-  steps, ``n`` chosen so that the image motion over a step (the 99th percentile over a pixel
+  steps, ``n`` chosen so that the image motion over a step (the ``motion_percentile`` over a pixel
   subsample of the 3-D points seen at the chunk start, projected with the chunk end pose) is at most
   ``max_px_per_step`` (n <= ``max_steps_per_chunk``). Both cameras are rendered at every step and
   :class:`~.dvs.DvsPixels` turns consecutive renders into events (log intensity linear in time
@@ -84,8 +84,8 @@ class SimConfig:
     Sensor: ``contrast_threshold`` (log units), ``threshold_sigma`` (per-pixel std, log units),
     ``refractory_s``, ``noise_rate_hz`` (background events per pixel per second), ``hot_pixel_fraction``
     and ``hot_pixel_rate_hz``, ``time_resolution_s`` (event time rounding; 0 = none).
-    Rendering: ``max_px_per_step``, ``max_log_per_step`` (None = contrast threshold), ``chunk_s``,
-    ``max_steps_per_chunk``.
+    Rendering: ``max_px_per_step`` (applied to the ``motion_percentile`` of the predicted pixel motion),
+    ``max_log_per_step`` (None = contrast threshold), ``chunk_s``, ``max_steps_per_chunk``.
     Outputs: ``frame_rate_hz``, ``gt_rate_hz``, ``imu_rate_hz`` (0 = no IMU), ``t_start_s`` (absolute
     time of t = 0), ``right_frames`` (write right grayscale frames), ``flow_frame0_quirk`` (copy GT
     flow frame 1 into frame 0, as MVSEC's files do).
@@ -106,6 +106,7 @@ class SimConfig:
     hot_pixel_rate_hz: float = 50.0
     time_resolution_s: float = 1e-6
     max_px_per_step: float = 0.5
+    motion_percentile: float = 99.0
     max_log_per_step: float | None = None
     chunk_s: float = 0.005
     max_steps_per_chunk: int = 64
@@ -134,6 +135,8 @@ class SimConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
                 raise ValueError(f"SimConfig.{name} must be a finite number >= 0, got {v!r}")
+        if not (0 < self.motion_percentile <= 100):
+            raise ValueError("SimConfig.motion_percentile must be in (0, 100]")
         if self.hot_pixel_fraction > 1:
             raise ValueError("SimConfig.hot_pixel_fraction must be <= 1")
         if self.max_log_per_step is not None and not (self.max_log_per_step > 0):
@@ -333,7 +336,8 @@ def run_simulation(scene: str, duration_s: float = 4.0, seed: int = 0,
             ta, tb = float(chunk_edges[c]), float(chunk_edges[c + 1])
             if tb <= ta:
                 continue
-            need = _max_motion_px(cam, depth_prev, traj.pose(ta), traj.pose(tb)) / config.max_px_per_step
+            need = _max_motion_px(cam, depth_prev, traj.pose(ta), traj.pose(tb),
+                                  percentile=config.motion_percentile) / config.max_px_per_step
             n = int(min(max(np.ceil(need), 1), config.max_steps_per_chunk))
             t_steps = ta + (tb - ta) * np.arange(1, n + 1) / n
             t_steps[-1] = tb

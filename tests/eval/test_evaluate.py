@@ -440,3 +440,40 @@ def test_evflownet_npz_gt(seq, tmp_path):
     pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V + np.array([0, 2.0]) / (t1 - t0))
     m = evaluate_flow(seq["data"], npz, pred, 1, out_dir=tmp_path / "out", progress=False, figures=0)
     assert m["sequence_metrics"]["aee"] == pytest.approx(2.0, abs=1e-3)
+
+
+def test_trajectory_chain_exact_and_reanchored():
+    ts = T_START + np.array([0.0, 0.1, 0.2, 0.3, 0.5, 0.6])
+    pairs = [(0, 1), (1, 2), (2, 3), (4, 5)]  # gap between 0.3 and 0.5: restart from the GT pose
+    traj = []
+    for a, b in pairs:
+        T0, T1 = gt_pose(ts[a]), gt_pose(ts[b])
+        rel = np.linalg.inv(T0) @ T1
+        traj.append((ts[a], ts[b], T0, T1, rel[:3, :3], 7.0 * rel[:3, 3]))  # scale is not used
+    gt_xyz, est_xyz, t = ev_mod._trajectory(traj, 1e-9)
+    np.testing.assert_allclose(t, ts)
+    np.testing.assert_allclose(est_xyz, gt_xyz, atol=1e-12)
+    np.testing.assert_allclose(gt_xyz, np.stack([gt_pose(s)[:3, 3] for s in ts]))
+    # a rotation error drifts the chained estimate
+    bad = [(a, b, T0, T1, Rotation.from_rotvec([0, 0.2, 0]).as_matrix() @ R, tt) for a, b, T0, T1, R, tt in traj]
+    _, est_bad, _ = ev_mod._trajectory(bad, 1e-9)
+    assert np.abs(est_bad[3] - gt_xyz[3]).max() > 1e-3
+    np.testing.assert_allclose(est_bad[4], gt_xyz[4])  # re-anchored after the gap
+
+
+def test_pred_event_indices_that_differ_warn(seq, tmp_path):
+    with MvsecData(seq["data"]) as d:
+        windows = [(t0, t1, e0 + 1, e1 + 1) for t0, t1, e0, e1 in d.frame_windows(1)]
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V, windows=windows)
+    with pytest.warns(UserWarning, match="event_i0/event_i1 differ"):
+        m = run(seq, pred, tmp_path / "out")
+    assert m["notes"] and m["sequence_metrics"]["aee"] < 1e-4
+    for r in m["windows"]:  # the data file's ranges are used
+        assert r["n_pixels"] == count_pixels(seq["events"], r["t0_s"], r["t1_s"])
+
+
+def test_section_that_the_gt_cannot_hold(seq, tmp_path):
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V)
+    with pytest.raises(EvaluationError, match="section start frame 60 outside.*--all-windows"):
+        run(seq, pred, tmp_path / "out", sequence="indoor_flying1")
+    assert run(seq, pred, tmp_path / "out", sequence="indoor_flying1", section="all")["section"] is None

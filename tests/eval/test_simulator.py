@@ -274,6 +274,8 @@ def test_write_and_read_back(tmp_path):
         assert a.keys() == b.keys()
         for k in a:
             assert np.array_equal(a[k], b[k], equal_nan=a[k].dtype.kind == "f"), k
+        assert paths[key].read_bytes() == paths2[key].read_bytes()   # byte-identical files
+    assert paths["camchain"].read_text() == paths2["camchain"].read_text()
 
 
 def test_flashing_light_makes_120hz_events():

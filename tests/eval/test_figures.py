@@ -1,0 +1,131 @@
+"""Evaluation figures: valid PNGs, the flow panels show exactly flow_to_rgb on the event pixels, the
+colour-wheel inset, the error map, trajectories, bad shapes."""
+
+from __future__ import annotations
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.image as mpimg  # noqa: E402
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from cmax.events import from_arrays  # noqa: E402
+from eval.colors import color_wheel_image, flow_to_rgb  # noqa: E402
+from eval.figures import (  # noqa: E402
+    FigureError,
+    add_color_wheel_inset,
+    flow_panel,
+    save_flow_figure,
+    save_trajectory_figure,
+    save_window_figure,
+)
+
+H, W = 24, 32
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+def flows(seed=0):
+    rng = np.random.default_rng(seed)
+    gt = np.stack([np.full((H, W), 2.0), np.full((H, W), -1.0)])
+    pred = gt + rng.normal(0, 0.3, gt.shape)
+    count = (rng.random((H, W)) < 0.4).astype(np.int64) * rng.integers(1, 5, (H, W))
+    return gt, pred, count
+
+
+def check_png(path, min_size=(50, 50)):
+    assert path.read_bytes()[:8] == PNG
+    img = mpimg.imread(path)
+    assert img.ndim == 3 and img.shape[0] >= min_size[0] and img.shape[1] >= min_size[1]
+    return img
+
+
+def test_flow_panel_is_flow_to_rgb_on_event_pixels():
+    gt, _, count = flows()
+    gt[0, :, :5] = 7.0  # a longer part
+    fig, ax = plt.subplots()
+    used = flow_panel(ax, gt, count > 0, max_flow=None)
+    shown = ax.images[0].get_array()
+    expect_max = float(np.percentile(np.hypot(gt[0], gt[1])[count > 0], 99))
+    assert used == pytest.approx(expect_max)
+    np.testing.assert_array_equal(np.asarray(shown), flow_to_rgb(gt, count > 0, max_flow=expect_max))
+    assert np.all(np.asarray(shown)[count == 0] == 0)  # no events: black
+    assert len(ax.child_axes) == 1  # the colour-wheel inset
+    np.testing.assert_array_equal(np.asarray(ax.child_axes[0].images[0].get_array()), color_wheel_image(64))
+    plt.close(fig)
+
+
+def test_inset_and_fixed_scale():
+    gt, _, _ = flows()
+    fig, ax = plt.subplots()
+    assert flow_panel(ax, gt, None, max_flow=10.0, wheel=False) == 10.0
+    assert ax.child_axes == []
+    inset = add_color_wheel_inset(ax, size=32)
+    assert inset.images[0].get_array().shape == (32, 32, 3)
+    plt.close(fig)
+
+
+def test_window_figure_png_and_error_map(tmp_path, monkeypatch):
+    gt, pred, count = flows()
+    captured = {}
+    import eval.figures as figmod
+
+    real = figmod.save_figure_png
+
+    def spy(fig, path, dpi=110):
+        captured["axes"] = fig.axes
+        captured["ee"] = np.ma.filled(fig.axes[3].images[0].get_array().astype(float), np.nan)
+        return real(fig, path, dpi)
+
+    monkeypatch.setattr(figmod, "save_figure_png", spy)
+    path = save_window_figure(tmp_path / "w.png", gt, pred, count, count > 0, title="t")
+    check_png(path)
+    ee = np.sqrt(((pred - gt) ** 2).sum(0))
+    np.testing.assert_allclose(captured["ee"][count > 0], ee[count > 0])
+    assert np.all(np.isnan(captured["ee"][count == 0]))
+    assert "AEE" in captured["axes"][3].get_title()
+    assert f"{ee[count > 0].mean():.3f}" in captured["axes"][3].get_title()
+
+
+def test_window_figure_with_warped_events(tmp_path):
+    rng = np.random.default_rng(1)
+    n = 400
+    t = np.sort(rng.uniform(0.0, 0.05, n))
+    x = np.clip(rng.integers(2, 20, n) + 100.0 * t, 0, W - 1)
+    y = rng.integers(2, 20, n).astype(np.float64)
+    events = from_arrays(x, y, t, np.ones(n, np.int8), (H, W))
+    flow = np.stack([np.full((H, W), 100.0), np.zeros((H, W))])
+    count = np.zeros((H, W), np.int64)
+    np.add.at(count, (np.rint(y).astype(int), np.rint(x).astype(int)), 1)
+    path = save_window_figure(tmp_path / "w.png", flow * 0.05, flow * 0.05, count, events=events,
+                              flow_px_per_s=flow, t_ref_s=0.0)
+    img = check_png(path)
+    plain = check_png(save_window_figure(tmp_path / "p.png", flow * 0.05, flow * 0.05, count))
+    assert img.shape[1] > plain.shape[1]  # six panels instead of four
+
+
+def test_flow_figure_and_trajectory(tmp_path):
+    gt, _, count = flows()
+    check_png(save_flow_figure(tmp_path / "f.png", gt, count > 0, title="flow"))
+    s = np.linspace(0, 1, 20)
+    gt_xyz = np.stack([s, np.sin(s), 0.1 * s], 1)
+    check_png(save_trajectory_figure(tmp_path / "t.png", gt_xyz, gt_xyz + 0.01, t_s=100 + s))
+    check_png(save_trajectory_figure(tmp_path / "t2.png", gt_xyz, gt_xyz))
+
+
+def test_bad_shapes(tmp_path):
+    gt, pred, count = flows()
+    with pytest.raises(FigureError, match="gt_px"):
+        save_window_figure(tmp_path / "x.png", gt[0], pred, count)
+    with pytest.raises(FigureError, match="pred_px"):
+        save_window_figure(tmp_path / "x.png", gt, pred[:, :-1], count)
+    with pytest.raises(FigureError, match="event_count"):
+        save_window_figure(tmp_path / "x.png", gt, pred, count[:-1])
+    with pytest.raises(FigureError, match="same shape"):
+        save_trajectory_figure(tmp_path / "x.png", np.zeros((3, 3)), np.zeros((4, 3)))
+    with pytest.raises(FigureError, match="NaN"):
+        save_trajectory_figure(tmp_path / "x.png", np.full((3, 3), np.nan), np.zeros((3, 3)))
+    with pytest.raises(FigureError, match="t_s"):
+        save_trajectory_figure(tmp_path / "x.png", np.zeros((3, 3)), np.zeros((3, 3)), t_s=[1, 2])
+    assert not list(tmp_path.iterdir())  # nothing written

@@ -1,0 +1,164 @@
+"""``cmax evaluate``, ``cmax tables`` and ``cmax simulate``: end to end, output, bad input."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from eval.mvsec import MvsecData
+from eval.mvsec_gt import MvsecGT
+from scripts.cli import main
+from tests.eval.test_evaluate import PNG, V, make_pred, make_sequence
+
+
+def cli(capsys, *argv):
+    rc = main([str(a) for a in argv])
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+@pytest.fixture
+def evaluated(tmp_path, capsys):
+    seq = make_sequence(tmp_path)
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V + np.array([1.0, 0]) / (t1 - t0))
+    out = tmp_path / "eval_ours"
+    rc, stdout, err = cli(capsys, "evaluate", "--data", seq["data"], "--gt", seq["gt"], "--pred", pred,
+                          "--dt", 1, "--out", out, "--no-progress", "--method", "ours",
+                          "--sequence", "indoor_flying1", "--all-windows", "--figures", 1)
+    return seq, pred, out, rc, stdout, err
+
+
+def test_evaluate_end_to_end(evaluated):
+    seq, pred, out, rc, stdout, err = evaluated
+    assert rc == 0, err
+    assert "ours on indoor_flying1, dt = 1, protocol standard: AEE 1.000 px, 0.00 % outliers over 16 of 16" \
+        in stdout
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["method"] == "ours" and m["sequence_metrics"]["aee"] == pytest.approx(1.0, abs=1e-3)
+    assert (out / m["figures"][0]).read_bytes()[:8] == PNG
+
+
+def test_tables_prints_the_method_row(evaluated, tmp_path, capsys):
+    _, _, out, rc, _, _ = evaluated
+    assert rc == 0
+    rc, stdout, err = cli(capsys, "tables", out)
+    assert rc == 0, err
+    row = next(line for line in stdout.splitlines() if "| ours |" in line)
+    assert row == "| dt = 1 frame | ours | - | - | 1.00 | 0.0 | - | - | - | - |"
+    assert "(published)" not in stdout
+    rc, stdout, _ = cli(capsys, "tables", out, "--published", "--format", "latex", "--out", tmp_path / "t.tex")
+    assert rc == 0
+    assert r"ours & - & - & 1.00 & 0.0" in stdout and "Zhu et al. 2019 (published)" in stdout
+    assert (tmp_path / "t.tex").read_text() == stdout
+
+
+def test_tables_other_sequences(tmp_path, capsys):
+    seq = make_sequence(tmp_path)
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V + np.array([0, 2.0]) / (t1 - t0))
+    assert cli(capsys, "evaluate", "--data", seq["data"], "--gt", seq["gt"], "--pred", pred, "--dt", 1,
+               "--out", tmp_path / "ev", "--no-progress", "--figures", 0)[0] == 0
+    rc, stdout, err = cli(capsys, "tables", tmp_path / "ev")
+    assert rc == 0 and "| toy |" not in stdout and "not in the paper's columns" in err and "seq" in err
+    rc, stdout, _ = cli(capsys, "tables", tmp_path / "ev", "--sequences", "seq")
+    assert rc == 0 and "| dt = 1 frame | toy | 2.00 | 0.0 |" in stdout
+
+
+def test_evaluate_resume_and_protocol(evaluated, capsys):
+    seq, pred, out, *_ = evaluated
+    base = ["evaluate", "--data", seq["data"], "--gt", seq["gt"], "--pred", pred, "--dt", 1, "--out", out,
+            "--no-progress", "--method", "ours", "--sequence", "indoor_flying1", "--all-windows",
+            "--figures", 0]
+    rc, stdout, _ = cli(capsys, *base, "--resume")
+    assert rc == 0 and "AEE 1.000 px" in stdout
+    other = [a if a != "indoor_flying1" else "indoor_flying2" for a in base]
+    rc, _, err = cli(capsys, *other, "--resume")
+    assert rc == 2 and err.startswith("cmax: error:") and "cannot resume" in err and "sequence" in err
+    rc, _, err = cli(capsys, *base, "--protocol", "evflownet")  # its 256 x 256 crop exceeds 30 x 40
+    assert rc == 2 and "does not fit a 30x40 frame" in err
+
+
+def test_evaluate_bad_input(tmp_path, capsys):
+    seq = make_sequence(tmp_path)
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V)
+    args = ["evaluate", "--data", seq["data"], "--gt", seq["gt"], "--pred", pred, "--out", tmp_path / "o",
+            "--no-progress"]
+    rc, _, err = cli(capsys, *args, "--dt", 4)
+    assert rc == 2 and "cmax: error:" in err and "do not match" in err and "looks like dt = 1" in err
+    assert len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "o" / "metrics.json").exists()
+    rc, _, err = cli(capsys, *args[:4], tmp_path / "missing_gt.hdf5", *args[5:], "--dt", 1)
+    assert rc == 2 and "GT file not found" in err
+    rc, _, err = cli(capsys, *args, "--dt", 1, "--figures", -1)
+    assert rc == 2 and "--figures" in err
+    with pytest.raises(SystemExit):
+        main([str(a) for a in args] + ["--dt", "2"])  # argparse: only 1 or 4
+    capsys.readouterr()
+    bad = make_pred(tmp_path / "bad.h5", seq["data"], 1, lambda k, t0, t1: V, status=["nope"] * 16)
+    rc, stdout, _ = cli(capsys, *args[:6], bad, *args[7:], "--dt", 1)
+    assert rc == 1 and "no window could be scored" in stdout
+
+
+def test_tables_bad_input(tmp_path, capsys):
+    (tmp_path / "empty").mkdir()
+    rc, _, err = cli(capsys, "tables", tmp_path / "empty")
+    assert rc == 2 and "no metrics.json found" in err
+    (tmp_path / "broken").mkdir()
+    (tmp_path / "broken" / "metrics.json").write_text("{not json")
+    rc, _, err = cli(capsys, "tables", tmp_path / "broken")
+    assert rc == 2 and "cannot read" in err
+
+
+def test_simulate_wiring(tmp_path, capsys, monkeypatch):
+    import eval.simulator as sim
+
+    seen = {}
+
+    def fake(scene, out_dir, name=None, duration_s=4.0, seed=0, config=None, **overrides):
+        seen.update(scene=scene, out_dir=str(out_dir), name=name, duration_s=duration_s, seed=seed, **overrides)
+        return {"data": tmp_path / "x_data.hdf5", "gt": tmp_path / "x_gt.hdf5", "num_events": {"left": 7}}
+
+    monkeypatch.setattr(sim, "simulate", fake)
+    rc, stdout, err = cli(capsys, "simulate", "rotation", "--out", tmp_path, "--name", "x", "--duration", 0.5,
+                          "--seed", 3, "--no-progress")
+    assert rc == 0, err
+    assert seen == {"scene": "rotation", "out_dir": str(tmp_path), "name": "x", "duration_s": 0.5, "seed": 3,
+                    "progress": False}
+    assert "left 7 events" in stdout and "x_data.hdf5" in stdout
+    rc, stdout, _ = cli(capsys, "simulate", "--list")
+    assert rc == 0 and stdout.split() == list(sim.list_scenes())
+    for argv, msg in ((["simulate", "nowhere", "--out", tmp_path], "unknown scene"),
+                      (["simulate", "rotation"], "--out DIR is required"),
+                      (["simulate", "rotation", "--out", tmp_path, "--duration", 0], "--duration"),
+                      (["simulate", "rotation", "--out", tmp_path, "--seed", -1], "--seed")):
+        rc, _, err = cli(capsys, *argv)
+        assert rc == 2 and msg in err, (argv, err)
+
+
+def test_simulate_then_evaluate_exact_gt(tmp_path, capsys):
+    """A short real simulation, then a prediction made from its own GT flow: AEE 0."""
+    rc, _, err = cli(capsys, "simulate", "rotation", "--out", tmp_path, "--name", "rot", "--duration", 0.15,
+                     "--seed", 1, "--no-progress")
+    assert rc == 0, err
+    data, gt = tmp_path / "rot_data.hdf5", tmp_path / "rot_gt.hdf5"
+    with MvsecData(data) as d:
+        windows = d.frame_windows(1)
+        size = d.sensor_size
+    from eval.flow_gt import propagate_flow_gt
+
+    with MvsecGT(gt) as g:
+        ts = g.flow_dist_ts
+        flows = {}
+        for i, (t0, t1, *_r) in enumerate(windows):
+            try:
+                flows[i] = propagate_flow_gt(ts, g.flow_dist, t0, t1)[0] / (t1 - t0)
+            except ValueError:
+                flows[i] = np.zeros((2, *size))
+    pred = make_pred(tmp_path / "p.h5", data, 1, lambda k, t0, t1: flows[k], size=size)
+    rc, stdout, err = cli(capsys, "evaluate", "--data", data, "--gt", gt, "--pred", pred, "--dt", 1,
+                          "--out", tmp_path / "ev", "--no-progress", "--figures", 0)
+    assert rc == 0, err
+    m = json.loads((tmp_path / "ev" / "metrics.json").read_text())
+    assert m["sequence_metrics"]["n_windows"] >= 1
+    assert m["sequence_metrics"]["aee"] < 1e-3 and m["sequence_metrics"]["outlier_pct"] == 0.0
