@@ -18,6 +18,7 @@ against the numba kernel before timing (relative difference <= 1e-9).
 from __future__ import annotations
 
 import argparse
+from functools import partial
 
 import _timing  # noqa: I001  (first: pins the BLAS pools before numpy loads)
 import numpy as np
@@ -120,13 +121,13 @@ def main() -> None:
                          ("synthetic translation, 30k events", synthetic_input())):
         loss = TimestampLoss((H, W), TAU_REFS, EPS, normalize=True)
         dval, dgrad = check_equal(loss, arrays)
-        t_grad = _timing.cpu_time(lambda: loss(*arrays), rounds=rounds, min_round_s=0.1)
-        t_val = _timing.cpu_time(lambda: loss(*arrays, grad=False), rounds=rounds, min_round_s=0.1)
+        t_grad = _timing.cpu_time(partial(loss, *arrays), rounds=rounds, min_round_s=0.1)
+        t_val = _timing.cpu_time(partial(loss, *arrays, grad=False), rounds=rounds, min_round_s=0.1)
         tx, ty, ttau, tpol, tu, tv = (torch.from_numpy(np.ascontiguousarray(a)) for a in arrays)
         ut = tu.clone().requires_grad_(True)
         vt = tv.clone().requires_grad_(True)
 
-        def torch_call():
+        def torch_call(tx=tx, ty=ty, ttau=ttau, tpol=tpol, ut=ut, vt=vt):
             ut.grad = None
             vt.grad = None
             torch_timestamp_loss(tx, ty, ttau, tpol, ut, vt, (H, W)).backward()

@@ -12,6 +12,7 @@ first 30,000 events, and for 1M events the whole recording tiled in time).
 from __future__ import annotations
 
 import argparse
+from functools import partial
 
 import _timing  # noqa: I001  (first: pins the BLAS pools before numpy loads)
 import numpy as np
@@ -94,8 +95,8 @@ def main() -> None:
         err = float(np.abs(vol - ref).max())
         if err > 1e-5 * max(1.0, float(np.abs(ref).max())):
             raise AssertionError(f"{name}: event_volume differs from the np.add.at volume by {err}")
-        tk = _timing.cpu_time(lambda: event_volume(ev, NUM_BINS, num_threads=1), rounds=rounds)
-        tn = _timing.cpu_time(lambda: numpy_volume(ev.x, ev.y, ev.t, ev.p, NUM_BINS, H, W),
+        tk = _timing.cpu_time(partial(event_volume, ev, NUM_BINS, num_threads=1), rounds=rounds)
+        tn = _timing.cpu_time(partial(numpy_volume, ev.x, ev.y, ev.t, ev.p, NUM_BINS, H, W),
                               rounds=max(1, rounds // 2), min_round_s=0.2, warmup=0)
         rows.append([name, f"{n:,}", f"{tk.median_s * 1e3:.3f}", f"{n / tk.median_s / 1e6:.1f}",
                      f"{tn.median_s * 1e3:.1f}", f"{n / tn.median_s / 1e6:.2f}",

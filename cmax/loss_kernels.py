@@ -68,12 +68,15 @@ def _ts_loss_kernel(x, y, tau, pol, u, v, tau_refs, height, width, eps, normaliz
     Per reference: (a) one branch-free, vectorisable loop warps every event and keeps its cell
     (flat index of the top-left corner, or -1 where a corner is outside the image) and fractions in
     small per-event arrays; (b) the splat reads them (four straight-line corners for interior events
-    with non-zero fractions, the general bounds-checked loop otherwise); (c) per touched cell, T and
+    with non-zero fractions and a branch-free touched list, the general bounds-checked loop
+    otherwise); (c) per touched cell, T and
     the loss; (d) the gradient gather reuses (a)'s cells; (e) the touched cells are cleared.
-    (Measured on 30k real events, 2 refs, one thread: 1.8 ms before, about 0.8 ms after.)
+    Measured (30k events, 346 x 260, 2 refs, with gradient, one thread; benchmarks/bench_loss.py):
+    real events 1.8 -> 0.8 ms, synthetic events spread over the image 3.0 -> 1.6 ms.
     """
     n = x.shape[0]
     hw = height * width
+    cap = touched.shape[0]
     if want_grad:
         for i in range(n):
             gu[i] = 0.0
@@ -104,8 +107,9 @@ def _ts_loss_kernel(x, y, tau, pol, u, v, tau_refs, height, width, eps, normaliz
             fy = fys[i]
             ti = tau[i]
             q = qs[i]
-            if q >= 0 and fx > 0.0 and fy > 0.0:
-                # all four corners inside, all four weights > 0 (1 - f > 0 since f < 1)
+            if q >= 0 and fx > 0.0 and fy > 0.0 and nt + 4 <= cap:
+                # all four corners inside, all four weights > 0 (1 - f > 0 since f < 1), and four
+                # free slots in ``touched`` for the branch-free writes below
                 q2 = q + width
                 gx = 1.0 - fx
                 gy = 1.0 - fy
@@ -129,18 +133,15 @@ def _ts_loss_kernel(x, y, tau, pol, u, v, tau_refs, height, width, eps, normaliz
                 st[q + 1] = b10 + w10 * ti
                 st[q2] = b01 + w01 * ti
                 st[q2 + 1] = b11 + w11 * ti
-                if a00 == 0.0:
-                    touched[nt] = q
-                    nt += 1
-                if a10 == 0.0:
-                    touched[nt] = q + 1
-                    nt += 1
-                if a01 == 0.0:
-                    touched[nt] = q2
-                    nt += 1
-                if a11 == 0.0:
-                    touched[nt] = q2 + 1
-                    nt += 1
+                # branch-free touched list: write the slot, keep it only for a cell's first weight
+                touched[nt] = q
+                nt += a00 == 0.0
+                touched[nt] = q + 1
+                nt += a10 == 0.0
+                touched[nt] = q2
+                nt += a01 == 0.0
+                touched[nt] = q2 + 1
+                nt += a11 == 0.0
             else:
                 dt = tr - ti
                 x0, y0, fx, fy = _cell(x[i] + dt * u[i], y[i] + dt * v[i])

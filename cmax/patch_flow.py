@@ -67,7 +67,8 @@ class PatchFlowConfig:
     smooth_weight, smooth_eps: Charbonnier smoothness weight and constant (px per window).
     tau_refs: reference times of the loss in normalised window time (more than two: multi-reference).
     eps: offset of the average-timestamp denominator, in units of one event's weight.
-    canvas_margin_px: padding of the splatting canvas around the sensor (full-resolution pixels).
+    canvas_margin_px: padding of the splatting canvas around the sensor (full-resolution pixels); the
+        flow is bounded by it (pixels per window), so no event can leave the canvas.
     dither: amplitude in pixels of a fixed sub-pixel dither of the coordinates (0: off); dither_seed.
     max_iter: L-BFGS iterations of each level; ftol: its relative tolerance on the loss.
     min_events: windows with fewer events are flagged ``too_few_events``.
@@ -88,16 +89,16 @@ class PatchFlowConfig:
     """
 
     patch_size: int = 16
-    model: str = "constant"
+    model: str = "bilinear"
     coarse_patch_sizes: tuple[int, ...] = (64, 32)
-    level_scales: tuple[float, ...] = (0.25, 0.25, 0.5, 1.0)
+    level_scales: tuple[float, ...] = (0.25, 0.25, 1.0, 1.0)
     max_events_coarse: int = 8000
-    smooth_weight: float = 0.01
+    smooth_weight: float = 0.003
     smooth_eps: float = 0.05
     tau_refs: tuple[float, ...] = (0.0, 1.0)
-    eps: float = 0.02
+    eps: float = 0.05
     canvas_margin_px: int = 48
-    dither: float = 1.0
+    dither: float = 0.7
     dither_seed: int = 0
     max_iter: tuple[int, ...] = (25, 25, 20, 15)
     ftol: float = 1e-6
@@ -130,8 +131,10 @@ class PatchFlowConfig:
             raise ValueError("max_events_coarse and max_iter must be >= 1, search_range_px >= 0")
         if not (self.eps >= 0 and self.smooth_weight >= 0 and self.smooth_eps > 0 and self.dither >= 0):
             raise ValueError("eps, smooth_weight and dither must be >= 0 and smooth_eps > 0")
-        if self.canvas_margin_px < 0:
-            raise ValueError("canvas_margin_px must be >= 0")
+        if self.canvas_margin_px <= 0:
+            raise ValueError("canvas_margin_px must be > 0 (it also bounds the flow, px per window)")
+        if self.search_range_px > self.canvas_margin_px:
+            raise ValueError("search_range_px must not exceed canvas_margin_px")
 
     def to_attrs(self) -> dict:
         """Flat dict of plain values, for HDF5 attributes."""
@@ -247,7 +250,11 @@ class PatchFlowSolver:
 
     def _minimize(self, level: _Level, start: np.ndarray, counter: list):
         c = self.config
-        res = minimize(self._objective(level, counter), start.ravel(), jac=True, method="L-BFGS-B",
+        # |flow| <= canvas margin: no event can be pushed off the canvas (whose loss it would lower)
+        bound = float(c.canvas_margin_px)
+        start = np.clip(start.ravel(), -bound, bound)
+        res = minimize(self._objective(level, counter), start, jac=True, method="L-BFGS-B",
+                       bounds=[(-bound, bound)] * start.size,
                        options={"maxiter": c.max_iter[level.index], "ftol": c.ftol, "gtol": 1e-10,
                                 "maxcor": 10})
         return res.x.reshape((2,) + level.grid.grid_shape), float(res.fun), int(res.nit)

@@ -58,9 +58,9 @@ def test_zero_motion_gives_zero_flow(solver, windows):
 
 
 # Issue targets: piecewise and rotational flow <= 5 %, an object over a background <= 10 %.
-# Measured with the default configuration on these scenes: about 16 %, 14 % and 16 %; these bounds
-# guard against regressions until the targets are met.
-@pytest.mark.parametrize("scene,bound", [("piecewise", 0.20), ("rotation", 0.20), ("object", 0.20)])
+# Measured with the default configuration (seeds 3 and 7): piecewise 6.3 / 6.8 %, rotation 7.2 / 6.0 %,
+# object 8.8 / 8.8 %. The first two bounds guard against regressions until the target is met.
+@pytest.mark.parametrize("scene,bound", [("piecewise", 0.09), ("rotation", 0.09), ("object", 0.10)])
 def test_multi_motion_scenes_regression_bounds(solver, windows, scene, bound):
     win = windows[scene]
     result = solver.solve(win.events, win.t0_s, win.t1_s)
@@ -92,12 +92,12 @@ def test_deterministic(windows):
     assert a.loss_after == b.loss_after
 
 
-def test_bilinear_model_and_multi_reference_run(windows):
+@pytest.mark.parametrize("kwargs,bound", [({"model": "constant"}, 0.15), ({"tau_refs": (0.0, 0.5, 1.0)}, 0.12)])
+def test_piecewise_constant_model_and_multi_reference(windows, kwargs, bound):
     win = windows["rotation"]
-    config = PatchFlowConfig(model="bilinear", tau_refs=(0.0, 0.5, 1.0))
-    result = PatchFlowSolver(SHAPE, config).solve(win.events, win.t0_s, win.t1_s)
+    result = PatchFlowSolver(SHAPE, PatchFlowConfig(**kwargs)).solve(win.events, win.t0_s, win.t1_s)
     assert result.status == "ok"
-    assert relative_aee(result, win) <= 0.20
+    assert relative_aee(result, win) <= bound
 
 
 def test_flagged_windows(solver, windows):
