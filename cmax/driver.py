@@ -195,8 +195,13 @@ def _flagged(window: Window, sensor_size, status: str, num_events: int, seconds:
 
 
 def solve_window(solver: Callable, source: EventSource, window: Window, sensor_size: tuple[int, int],
-                 min_events: int = 1) -> WindowRecord:
+                 min_events: int = 1, min_window_events: int = 0) -> WindowRecord:
     """Solve one window (or flag it); see the module docstring for the statuses.
+
+    With ``min_window_events`` > 0, a window holding fewer events is solved on the
+    ``min_window_events`` events centred on it (as the learned methods read a fixed number of events
+    per input, Zhu et al. 2019): the flow in px/s is then estimated over that longer time and
+    reported for the window; the record's ``num_events`` counts the events used.
 
     Raises:
         DriverError: the window's events cannot be read or are invalid for the sensor size.
@@ -207,23 +212,33 @@ def solve_window(solver: Callable, source: EventSource, window: Window, sensor_s
         return _flagged(window, sensor_size, "zero_duration", n, time.perf_counter() - start)
     if n < min_events:
         return _flagged(window, sensor_size, "too_few_events", n, time.perf_counter() - start)
+    e0, e1 = int(window.e0), int(window.e1)
+    t0_s, t1_s = float(window.t0_s), float(window.t1_s)
+    if n < min_window_events <= source.num_events:
+        mid = (e0 + e1) // 2
+        e0 = min(max(0, mid - min_window_events // 2), source.num_events - min_window_events)
+        e1 = e0 + min_window_events
+        n = e1 - e0
     try:
-        events = source.events(window.e0, window.e1)
+        events = source.events(e0, e1)
         if events.sensor_size is None:
             events = dataclasses.replace(events, sensor_size=tuple(sensor_size))
     except (EventsError, OSError, ValueError) as exc:
         raise DriverError(f"events [{window.e0}, {window.e1}) of window [{window.t0_s!r}, {window.t1_s!r}): "
                           f"{exc}") from exc
     if len(events) != n:
-        raise DriverError(f"window [{window.t0_s!r}, {window.t1_s!r}): asked for events [{window.e0}, "
-                          f"{window.e1}) but the source returned {len(events)} (it has {source.num_events})")
+        raise DriverError(f"window [{window.t0_s!r}, {window.t1_s!r}): asked for events [{e0}, "
+                          f"{e1}) but the source returned {len(events)} (it has {source.num_events})")
     if tuple(events.sensor_size) != tuple(sensor_size):
         raise DriverError(f"the source's events have sensor size {events.sensor_size}, the run uses "
                           f"{tuple(sensor_size)}")
     if events.t[-1] == events.t[0]:
         return _flagged(window, sensor_size, "zero_duration", n, time.perf_counter() - start)
+    if (e0, e1) != (int(window.e0), int(window.e1)):  # solved over the events' own time span
+        t0_s = min(t0_s, float(events.t[0]))
+        t1_s = max(t1_s, float(np.nextafter(events.t[-1], np.inf)))
     try:
-        result = solver(events, float(window.t0_s), float(window.t1_s), tuple(sensor_size))
+        result = solver(events, t0_s, t1_s, tuple(sensor_size))
         return result_to_record(result, window, sensor_size, n)
     except Exception as exc:  # a bad window never stops the run
         status = _one_line(f"error: {type(exc).__name__}: {exc}")
@@ -281,12 +296,15 @@ def _valid_part(path: Path, window: Window, sensor_size) -> bool:
 # -- workers --------------------------------------------------------------------------------------------
 
 class _Runner:
-    def __init__(self, solver, source, windows, sensor_size, min_events, parts: Path) -> None:
+    def __init__(self, solver, source, windows, sensor_size, min_events, parts: Path,
+                 min_window_events: int = 0) -> None:
         self.solver, self.source, self.windows = solver, source, windows
         self.sensor_size, self.min_events, self.parts = sensor_size, min_events, parts
+        self.min_window_events = int(min_window_events)
 
     def __call__(self, k: int) -> tuple[int, str]:
-        record = solve_window(self.solver, self.source, self.windows[k], self.sensor_size, self.min_events)
+        record = solve_window(self.solver, self.source, self.windows[k], self.sensor_size, self.min_events,
+                              self.min_window_events)
         _write_part(self.parts, k, record)
         return k, record.status
 
@@ -370,7 +388,7 @@ def _manifest(windows: list[Window], sensor_size, attrs: dict) -> dict:
 def run_windows(solver: Callable, source: EventSource, windows, out: str | os.PathLike, *, jobs: int = 1,
                 resume: bool = False, overwrite: bool = False, progress: bool = True, min_events: int = 1,
                 sensor_size: tuple[int, int] | None = None, attrs: dict | None = None,
-                keep_parts: bool = False) -> RunReport:
+                keep_parts: bool = False, min_window_events: int = 0) -> RunReport:
     """Solve every window and write the result file ``out`` (see the module docstring).
 
     Args:
@@ -388,6 +406,8 @@ def run_windows(solver: Callable, source: EventSource, windows, out: str | os.Pa
         sensor_size: (H, W); must equal ``source.sensor_size`` when given.
         attrs: settings stored with the result (JSON-able; method, solver settings, source, windowing).
         keep_parts: keep the part files after the result is written.
+        min_window_events: solve windows holding fewer events on this many events centred on them
+            (see :func:`solve_window`); 0 = off. Recorded in the result's attributes.
 
     Returns:
         a :class:`RunReport`.
@@ -473,7 +493,7 @@ def run_windows(solver: Callable, source: EventSource, windows, out: str | os.Pa
                               stacklevel=2)
                 path.unlink()
     todo = [k for k in range(len(windows)) if k not in done_ks]
-    runner = _Runner(solver, source, windows, sensor_size, min_events, parts)
+    runner = _Runner(solver, source, windows, sensor_size, min_events, parts, min_window_events)
     close = getattr(source, "close", None)
     if jobs > 1 and len(todo) > 1 and callable(close):
         close()  # forked workers must open their own file handles (the source reopens lazily)

@@ -82,6 +82,7 @@ class PatchFlowConfig:
         events starts from its own best if that scores ``search_min_gain`` (relative) better than the
         global flow (``search_steps`` < 2 disables the search).
     search_max_events: events scored by the search (deterministic stride subsample of the level's).
+    search_scale: the search scores on an image at most this scale of full resolution.
     search_levels: further levels (indices into the levels; 1 is the first patch grid, always
         searched) whose patches may switch to a searched flow: small objects show only on finer grids.
     propagation_rounds: on every finer grid, rounds in which a patch may take a neighbour's flow
@@ -108,6 +109,7 @@ class PatchFlowConfig:
     search_range_px: float = 24.0
     search_steps: int = 9
     search_max_events: int = 8000
+    search_scale: float = 0.5
     search_min_events: int = 100
     search_min_gain: float = 0.02
     search_levels: tuple[int, ...] = (2,)
@@ -121,7 +123,7 @@ class PatchFlowConfig:
         if len(self.level_scales) != len(self.coarse_patch_sizes) + 2:
             raise ValueError(f"level_scales needs {len(self.coarse_patch_sizes) + 2} entries (global, "
                              f"each coarse grid, final), got {len(self.level_scales)}")
-        if any(not (0 < s <= 1) for s in self.level_scales):
+        if any(not (0 < s <= 1) for s in self.level_scales + (self.search_scale,)):
             raise ValueError("level and search scales must be in (0, 1]")
         if len(self.tau_refs) < 1:
             raise ValueError("at least one reference time is needed")
@@ -315,8 +317,15 @@ class PatchFlowSolver:
             offsets = np.linspace(-c.search_range_px, c.search_range_px, c.search_steps)
             flows = np.array([(du, dv) for dv in offsets for du in offsets])
         stride = max(1, int(np.ceil(level.x.shape[0] / c.search_max_events)))
-        sub = _Level(level.grid, level.scale, level.loss, level.x[::stride], level.y[::stride],
-                     level.tau[::stride], level.pol[::stride], level.sampler)
+        # scored on a canvas at most search_scale of full resolution: it stays in cache
+        scale = min(level.scale, c.search_scale)
+        ratio = scale / level.scale
+        h, w = self.shape
+        m = c.canvas_margin_px
+        shape = (max(1, int(np.ceil((h + 2 * m) * scale))), max(1, int(np.ceil((w + 2 * m) * scale))))
+        sub = _Level(level.grid, scale, self._loss(shape), (level.x[::stride] + 0.5) * ratio - 0.5,
+                     (level.y[::stride] + 0.5) * ratio - 0.5, level.tau[::stride], level.pol[::stride],
+                     level.sampler)
         ones = np.ones(sub.x.shape[0])
         scores = self._patch_scores(sub, flows[:, :1] * ones, flows[:, 1:] * ones, self._owner(level)[::stride])
         counter[0] += flows.shape[0]

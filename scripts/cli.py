@@ -73,6 +73,9 @@ def _add_solve(p: argparse.ArgumentParser) -> None:
     p.add_argument("--overwrite", action="store_true", help="replace an existing result")
     p.add_argument("--patch-size", type=int, default=PatchFlowConfig.patch_size, metavar="PX",
                    help=f"patch size in pixels (default {PatchFlowConfig.patch_size})")
+    p.add_argument("--min-window-events", type=int, default=0, metavar="N",
+                   help="solve a window holding fewer than N events on the N events centred on it "
+                        "(the flow in px/s is then estimated over that longer time); default 0: off")
     p.add_argument("--sensor-size", type=int, nargs=2, default=None, metavar=("H", "W"),
                    help="sensor height and width; checked against the file")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -89,6 +92,8 @@ def _check_solve_args(args) -> None:
         raise CliError(f"--jobs must be >= 1, got {args.jobs}")
     if args.patch_size < 1:
         raise CliError(f"--patch-size must be >= 1, got {args.patch_size}")
+    if args.min_window_events < 0:
+        raise CliError(f"--min-window-events must be >= 0, got {args.min_window_events}")
     if args.frame_step is not None and args.frame_step < 1:
         raise CliError(f"--frame-step must be >= 1, got {args.frame_step}")
     if args.sensor_size is not None and min(args.sensor_size) < 1:
@@ -154,10 +159,12 @@ def _run_solve(args) -> int:
     config = PatchFlowConfig(patch_size=int(args.patch_size))
     solver = partial(solve_patch_flow, config=config)
     attrs = {"method": "patch_flow", "solver": config.to_attrs(),
-             "source_file": str(Path(args.events).resolve()), "min_events": config.min_events, **input_attrs}
+             "source_file": str(Path(args.events).resolve()), "min_events": config.min_events,
+             "min_window_events": int(args.min_window_events), **input_attrs}
     report = run_windows(solver, source, windows, args.out, jobs=args.jobs, resume=args.resume,
                          overwrite=args.overwrite, progress=not args.no_progress,
-                         min_events=config.min_events, attrs=attrs)
+                         min_events=config.min_events, attrs=attrs,
+                         min_window_events=int(args.min_window_events))
     result = read_result(report.path, load_flow=args.figure is not None)
     s = summarize(result)
     flagged = ", ".join(f"{k}: {v}" for k, v in sorted(s["status_counts"].items()))

@@ -359,3 +359,29 @@ def test_with_the_patch_flow_solver(tmp_path):
     r = read_result(out)
     assert r.flow_px_per_s.shape == (len(windows), 2, *SIZE) and r.status == ("ok",) * len(windows)
     assert np.all(np.isfinite(r.loss_before)) and np.all(r.num_events == [w.e1 - w.e0 for w in windows])
+
+
+def test_min_window_events_solves_sparse_windows_on_centred_events():
+    events = _events(3000)
+    source = InMemorySource(events)
+    seen = []
+
+    def solver(ev, t0_s, t1_s, sensor_size):
+        seen.append((len(ev), t0_s, t1_s, float(ev.t[0]), float(ev.t[-1])))
+        return fake_solver(ev, t0_s, t1_s, sensor_size)
+
+    small = Window(float(events.t[1000]), float(events.t[1100]), 1000, 1100)
+    record = solve_window(solver, source, small, SIZE, min_events=1, min_window_events=800)
+    n, t0, t1, first, last = seen[-1]
+    assert n == 800 and record.num_events == 800
+    assert first == events.t[650] and last == events.t[1449]  # centred on the window's events
+    assert t0 <= first and t1 > last  # the solver's window spans the events it was given
+    assert record.t0_s == small.t0_s and record.t1_s == small.t1_s  # reported for the window itself
+    # a window already holding enough events is solved as it is
+    big = Window(float(events.t[0]), float(events.t[2000]), 0, 2000)
+    solve_window(solver, source, big, SIZE, min_events=1, min_window_events=800)
+    assert seen[-1][:3] == (2000, big.t0_s, big.t1_s)
+    # near the end of the file the range is shifted to stay inside it
+    end = Window(float(events.t[2990]), float(events.t[2999]) + 1e-6, 2990, 3000)
+    solve_window(solver, source, end, SIZE, min_events=1, min_window_events=800)
+    assert seen[-1][0] == 800 and seen[-1][4] == events.t[2999]
