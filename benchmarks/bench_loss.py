@@ -27,6 +27,8 @@ import torch
 from cmax.loss_kernels import TimestampLoss, polarity_channel
 from cmax.synthetic import make_window
 
+__all__ = ["check_equal", "main", "real_input", "synthetic_input", "torch_timestamp_loss"]
+
 H, W = _timing.SENSOR
 N = 30_000
 TAU_REFS = (0.0, 1.0)

@@ -32,6 +32,8 @@ from cmax.loss_kernels import TimestampLoss
 from cmax.patch_flow import PatchFlowConfig, PatchFlowSolver
 from cmax.synthetic import make_window
 
+__all__ = ["loss_eval_cost", "main", "windows"]
+
 H, W = _timing.SENSOR
 N = 30_000
 PUBLISHED_S = 37.0  # model-based implementation, seconds per 30k-event window (issue 2)

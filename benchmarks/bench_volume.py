@@ -20,6 +20,8 @@ import numpy as np
 from cmax.events import Events, from_arrays
 from cmax.volume import event_volume
 
+__all__ = ["main", "numpy_volume", "tiled", "uniform_events"]
+
 NUM_BINS = 9
 H, W = _timing.SENSOR
 

@@ -17,6 +17,8 @@ import tempfile
 import time
 from pathlib import Path
 
+__all__ = ["BENCHMARKS", "main"]
+
 HERE = Path(__file__).resolve().parent
 BENCHMARKS = {"volume": "bench_volume.py", "loss": "bench_loss.py", "solver": "bench_solver.py"}
 

@@ -69,8 +69,8 @@ def _ts_loss_kernel(x, y, tau, pol, u, v, tau_refs, height, width, eps, normaliz
     (flat index of the top-left corner, or -1 where a corner is outside the image) and fractions in
     small per-event arrays; (b) the splat reads them (four straight-line corners for interior events
     with non-zero fractions and a branch-free touched list, the general bounds-checked loop
-    otherwise); (c) per touched cell, T and
-    the loss; (d) the gradient gather reuses (a)'s cells; (e) the touched cells are cleared.
+    otherwise); (c) per touched cell, T and the loss; (d) the gradient gather reuses (a)'s cells;
+    (e) the touched cells are cleared.
     Measured (30k events, 346 x 260, 2 refs, with gradient, one thread; benchmarks/bench_loss.py):
     real events 1.8 -> 0.8 ms, synthetic events spread over the image 3.0 -> 1.6 ms.
     """

@@ -47,28 +47,76 @@ def _splat_volume_one(buf, b_off, x, y, tstar, w, num_bins, height, width):
                 buf[b_off + b * hw + yy * width + xx] += w * wt * wy * wx
 
 
+@njit(cache=True, error_model="numpy")
+def _volume_chunk(buf, x, y, t, p, start, stop, t0, t1, num_bins, height, width, split_polarity):
+    """Splat events ``start:stop`` into ``buf`` (flat float64).
+
+    In blocks: a branch-free, vectorisable pass computes per event the flat index and the two time
+    weights of the common case (integer x, y inside the image, t* below the last bin: two adds);
+    the other events go through the general :func:`_splat_volume_one`.
+    """
+    hw = height * width
+    # t* = ((t - t0) / (t1 - t0)) (B - 1): the last event's ratio is exactly 1, so t* = B - 1 exactly
+    duration = t1 - t0 if t1 > t0 else 1.0
+    last_bin = float(num_bins - 1) if t1 > t0 else 0.0
+    block = 2048
+    qs = np.empty(block, np.int64)
+    w0s = np.empty(block)
+    w1s = np.empty(block)
+    for b_start in range(start, stop, block):
+        m = min(stop, b_start + block) - b_start
+        for k in range(m):
+            i = b_start + k
+            tstar = ((t[i] - t0) / duration) * last_bin
+            if split_polarity:
+                off = 0 if p[i] > 0 else num_bins * hw
+                w = 1.0
+            else:
+                off = 0
+                w = float(p[i])
+            xf = float(x[i])
+            yf = float(y[i])
+            b0f = np.floor(tstar)
+            x0f = np.floor(xf)
+            y0f = np.floor(yf)
+            ft = tstar - b0f
+            b0 = int(b0f)
+            x0 = int(x0f)
+            y0 = int(y0f)
+            ok = ((xf == x0f) & (yf == y0f) & (x0 >= 0) & (x0 < width) & (y0 >= 0) & (y0 < height)
+                  & (b0 >= 0) & (b0 < num_bins - 1))
+            qs[k] = off + b0 * hw + y0 * width + x0 if ok else -1
+            w0s[k] = w * (1.0 - ft)
+            w1s[k] = w * ft
+        for k in range(m):
+            q = qs[k]
+            if q >= 0:
+                buf[q] += w0s[k]
+                buf[q + hw] += w1s[k]
+                continue
+            i = b_start + k
+            tstar = ((t[i] - t0) / duration) * last_bin
+            if split_polarity:
+                off = 0 if p[i] > 0 else num_bins * hw
+                _splat_volume_one(buf, off, float(x[i]), float(y[i]), tstar, 1.0, num_bins, height, width)
+            else:
+                _splat_volume_one(buf, 0, float(x[i]), float(y[i]), tstar, float(p[i]), num_bins, height, width)
+
+
 @njit(cache=True, parallel=True)
 def _volume_kernel(x, y, t, p, t0, t1, num_bins, height, width, split_polarity, num_threads):
     n = x.shape[0]
     channels = 2 * num_bins if split_polarity else num_bins
     size = channels * height * width
-    # t* = (B - 1) * ((t - t0) / (t1 - t0)): dividing first makes the last event's t* exactly B - 1
-    # (multiplying by a precomputed (B - 1) / (t1 - t0) can give B - 1 - 1e-15 and a sliver in bin B - 2)
-    duration = t1 - t0 if t1 > t0 else 1.0
-    last_bin = float(num_bins - 1) if t1 > t0 else 0.0
+    if num_threads == 1:
+        buf = np.zeros(size)
+        _volume_chunk(buf, x, y, t, p, 0, n, t0, t1, num_bins, height, width, split_polarity)
+        return buf.astype(np.float32).reshape((channels, height, width))
     bufs = np.zeros((num_threads, size), dtype=np.float64)
     chunk = (n + num_threads - 1) // num_threads
     for k in prange(num_threads):
-        start = k * chunk
-        stop = min(n, start + chunk)
-        buf = bufs[k]
-        for i in range(start, stop):
-            tstar = ((t[i] - t0) / duration) * last_bin
-            if split_polarity:
-                off = 0 if p[i] > 0 else num_bins * height * width
-                _splat_volume_one(buf, off, float(x[i]), float(y[i]), tstar, 1.0, num_bins, height, width)
-            else:
-                _splat_volume_one(buf, 0, float(x[i]), float(y[i]), tstar, float(p[i]), num_bins, height, width)
+        _volume_chunk(bufs[k], x, y, t, p, k * chunk, min(n, (k + 1) * chunk), t0, t1, num_bins, height, width,
+                      split_polarity)
     out = np.zeros(size, dtype=np.float32)
     for j in prange(size):
         s = 0.0
