@@ -60,23 +60,109 @@ def _cell(xw, yw):
 
 
 @njit(cache=True, error_model="numpy")
+def _splat_pass(x, y, tau, pol, u, v, tr, height, width, s1, st, touched, qs, fxs, fys):
+    """Warp every event to ``tr`` (paper eq. 4) and splat weights and weighted timestamps into
+    ``s1`` / ``st``; returns the number of touched cells listed in ``touched``.
+
+    (a) one branch-free, vectorisable loop warps every event and keeps its cell (flat index of the
+    top-left corner, or -1 where a corner is outside the image) and fractions in ``qs``, ``fxs``,
+    ``fys`` (reused by the gradient pass); (b) the splat reads them: four straight-line corners for
+    interior events with non-zero fractions and a branch-free touched list, the general
+    bounds-checked loop otherwise.
+    """
+    n = x.shape[0]
+    hw = height * width
+    cap = touched.shape[0]
+    # (a) warp (paper eq. 4) and cell of every event
+    for i in range(n):
+        dt = tr - tau[i]
+        xw = x[i] + dt * u[i]
+        yw = y[i] + dt * v[i]
+        fx0 = np.floor(xw)
+        fy0 = np.floor(yw)
+        fxs[i] = xw - fx0
+        fys[i] = yw - fy0
+        x0 = int(fx0)
+        y0 = int(fy0)
+        inside = (x0 >= 0) & (x0 < width - 1) & (y0 >= 0) & (y0 < height - 1)
+        qs[i] = pol[i] * hw + y0 * width + x0 if inside else -1
+    # (b) splat weights and weighted timestamps
+    nt = 0
+    for i in range(n):
+        fx = fxs[i]
+        fy = fys[i]
+        ti = tau[i]
+        q = qs[i]
+        if q >= 0 and fx > 0.0 and fy > 0.0 and nt + 4 <= cap:
+            # all four corners inside, all four weights > 0 (1 - f > 0 since f < 1), and four
+            # free slots in ``touched`` for the branch-free writes below
+            q2 = q + width
+            gx = 1.0 - fx
+            gy = 1.0 - fy
+            w00 = gx * gy
+            w10 = fx * gy
+            w01 = gx * fy
+            w11 = fx * fy
+            a00 = s1[q]
+            a10 = s1[q + 1]
+            a01 = s1[q2]
+            a11 = s1[q2 + 1]
+            b00 = st[q]
+            b10 = st[q + 1]
+            b01 = st[q2]
+            b11 = st[q2 + 1]
+            s1[q] = a00 + w00
+            s1[q + 1] = a10 + w10
+            s1[q2] = a01 + w01
+            s1[q2 + 1] = a11 + w11
+            st[q] = b00 + w00 * ti
+            st[q + 1] = b10 + w10 * ti
+            st[q2] = b01 + w01 * ti
+            st[q2 + 1] = b11 + w11 * ti
+            # branch-free touched list: write the slot, keep it only for a cell's first weight
+            touched[nt] = q
+            nt += a00 == 0.0
+            touched[nt] = q + 1
+            nt += a10 == 0.0
+            touched[nt] = q2
+            nt += a01 == 0.0
+            touched[nt] = q2 + 1
+            nt += a11 == 0.0
+        else:
+            dt = tr - ti
+            x0, y0, fx, fy = _cell(x[i] + dt * u[i], y[i] + dt * v[i])
+            base = pol[i] * hw
+            for c in range(4):
+                xx = x0 + (c & 1)
+                yy = y0 + (c >> 1)
+                if xx < 0 or xx >= width or yy < 0 or yy >= height:
+                    continue
+                w = (fx if (c & 1) else 1.0 - fx) * (fy if (c >> 1) else 1.0 - fy)
+                if w <= 0.0:
+                    continue
+                q = base + yy * width + xx
+                if s1[q] == 0.0:
+                    touched[nt] = q
+                    nt += 1
+                s1[q] += w
+                st[q] += w * ti
+    return nt
+
+
+@njit(cache=True, error_model="numpy")
 def _ts_loss_kernel(x, y, tau, pol, u, v, tau_refs, height, width, eps, normalize, want_grad,
                     s1, st, touched, gu, gv, losses, counts):
     """Fused timestamp loss (+ gradient). ``s1``/``st`` are zeroed workspaces of size 2*H*W and are
     left zeroed; ``touched`` has room for min(4N, 2HW) indices; ``gu``/``gv`` are overwritten.
 
-    Per reference: (a) one branch-free, vectorisable loop warps every event and keeps its cell
-    (flat index of the top-left corner, or -1 where a corner is outside the image) and fractions in
-    small per-event arrays; (b) the splat reads them (four straight-line corners for interior events
-    with non-zero fractions and a branch-free touched list, the general bounds-checked loop
-    otherwise); (c) per touched cell, T and the loss; (d) the gradient gather reuses (a)'s cells;
+    Per reference: (a, b) :func:`_splat_pass` warps and splats, keeping each event's cell and
+    fractions; (c) per touched cell, T and the loss; (d) the gradient gather reuses the cells of (a);
     (e) the touched cells are cleared.
     Measured (30k events, 346 x 260, 2 refs, with gradient, one thread; benchmarks/bench_loss.py):
     real events 1.8 -> 0.8 ms, synthetic events spread over the image 3.0 -> 1.6 ms.
     """
     n = x.shape[0]
     hw = height * width
-    cap = touched.shape[0]
     if want_grad:
         for i in range(n):
             gu[i] = 0.0
@@ -87,79 +173,7 @@ def _ts_loss_kernel(x, y, tau, pol, u, v, tau_refs, height, width, eps, normaliz
     total = 0.0
     for r in range(tau_refs.shape[0]):
         tr = tau_refs[r]
-        # (a) warp (paper eq. 4) and cell of every event
-        for i in range(n):
-            dt = tr - tau[i]
-            xw = x[i] + dt * u[i]
-            yw = y[i] + dt * v[i]
-            fx0 = np.floor(xw)
-            fy0 = np.floor(yw)
-            fxs[i] = xw - fx0
-            fys[i] = yw - fy0
-            x0 = int(fx0)
-            y0 = int(fy0)
-            inside = (x0 >= 0) & (x0 < width - 1) & (y0 >= 0) & (y0 < height - 1)
-            qs[i] = pol[i] * hw + y0 * width + x0 if inside else -1
-        # (b) splat weights and weighted timestamps
-        nt = 0
-        for i in range(n):
-            fx = fxs[i]
-            fy = fys[i]
-            ti = tau[i]
-            q = qs[i]
-            if q >= 0 and fx > 0.0 and fy > 0.0 and nt + 4 <= cap:
-                # all four corners inside, all four weights > 0 (1 - f > 0 since f < 1), and four
-                # free slots in ``touched`` for the branch-free writes below
-                q2 = q + width
-                gx = 1.0 - fx
-                gy = 1.0 - fy
-                w00 = gx * gy
-                w10 = fx * gy
-                w01 = gx * fy
-                w11 = fx * fy
-                a00 = s1[q]
-                a10 = s1[q + 1]
-                a01 = s1[q2]
-                a11 = s1[q2 + 1]
-                b00 = st[q]
-                b10 = st[q + 1]
-                b01 = st[q2]
-                b11 = st[q2 + 1]
-                s1[q] = a00 + w00
-                s1[q + 1] = a10 + w10
-                s1[q2] = a01 + w01
-                s1[q2 + 1] = a11 + w11
-                st[q] = b00 + w00 * ti
-                st[q + 1] = b10 + w10 * ti
-                st[q2] = b01 + w01 * ti
-                st[q2 + 1] = b11 + w11 * ti
-                # branch-free touched list: write the slot, keep it only for a cell's first weight
-                touched[nt] = q
-                nt += a00 == 0.0
-                touched[nt] = q + 1
-                nt += a10 == 0.0
-                touched[nt] = q2
-                nt += a01 == 0.0
-                touched[nt] = q2 + 1
-                nt += a11 == 0.0
-            else:
-                dt = tr - ti
-                x0, y0, fx, fy = _cell(x[i] + dt * u[i], y[i] + dt * v[i])
-                base = pol[i] * hw
-                for c in range(4):
-                    xx = x0 + (c & 1)
-                    yy = y0 + (c >> 1)
-                    if xx < 0 or xx >= width or yy < 0 or yy >= height:
-                        continue
-                    w = (fx if (c & 1) else 1.0 - fx) * (fy if (c >> 1) else 1.0 - fy)
-                    if w <= 0.0:
-                        continue
-                    q = base + yy * width + xx
-                    if s1[q] == 0.0:
-                        touched[nt] = q
-                        nt += 1
-                    s1[q] += w
-                    st[q] += w * ti
+        nt = _splat_pass(x, y, tau, pol, u, v, tr, height, width, s1, st, touched, qs, fxs, fys)
         # (c) per pixel: T, loss; keep (A, B) of dL/dw = A tau_i + B in the workspace
         lr = 0.0
         for k in range(nt):

@@ -63,7 +63,7 @@ class PatchFlowConfig:
     patch_size: final patch size in pixels. model: "constant" or "bilinear" patch flow.
     coarse_patch_sizes: intermediate grids between the global flow and ``patch_size``.
     level_scales: image scale of each level (global refinement, each coarse grid, final); 1 = full.
-    max_events_coarse: events used at levels with scale < 1 (deterministic stride subsample).
+    level_max_events: events used at each level (deterministic stride subsample; 0 = all).
     smooth_weight, smooth_eps: Charbonnier smoothness weight and constant (px per window).
     tau_refs: reference times of the loss in normalised window time (more than two: multi-reference).
     eps: offset of the average-timestamp denominator, in units of one event's weight.
@@ -93,7 +93,7 @@ class PatchFlowConfig:
     model: str = "bilinear"
     coarse_patch_sizes: tuple[int, ...] = (64, 32)
     level_scales: tuple[float, ...] = (0.25, 0.25, 1.0, 1.0)
-    max_events_coarse: int = 8000
+    level_max_events: tuple[int, ...] = (8000, 8000, 0, 0)
     smooth_weight: float = 0.003
     smooth_eps: float = 0.05
     tau_refs: tuple[float, ...] = (0.0, 1.0)
@@ -129,8 +129,10 @@ class PatchFlowConfig:
             raise ValueError("at least one reference time is needed")
         if len(self.max_iter) != len(self.level_scales):
             raise ValueError(f"max_iter needs one entry per level ({len(self.level_scales)}), got {self.max_iter}")
-        if min((self.max_events_coarse,) + self.max_iter) < 1 or self.search_range_px < 0:
-            raise ValueError("max_events_coarse and max_iter must be >= 1, search_range_px >= 0")
+        if len(self.level_max_events) != len(self.level_scales):
+            raise ValueError(f"level_max_events needs one entry per level ({len(self.level_scales)})")
+        if min(self.max_iter) < 1 or min(self.level_max_events) < 0 or self.search_range_px < 0:
+            raise ValueError("max_iter must be >= 1, level_max_events >= 0, search_range_px >= 0")
         if not (self.eps >= 0 and self.smooth_weight >= 0 and self.smooth_eps > 0 and self.dither >= 0):
             raise ValueError("eps, smooth_weight and dither must be >= 0 and smooth_eps > 0")
         if self.canvas_margin_px <= 0:
@@ -307,6 +309,23 @@ class PatchFlowSolver:
             p = stacked[choice, :, np.arange(gh * gw)].T.reshape(p.shape)
         return p
 
+    def _scoring_level(self, level: _Level) -> tuple[_Level, np.ndarray]:
+        """``level``'s events for the discrete scores: at most ``search_max_events`` of them (stride
+        subsample), on a canvas at most ``search_scale`` of full resolution (it stays in cache);
+        and the patch each belongs to."""
+        c = self.config
+        stride = max(1, int(np.ceil(level.x.shape[0] / c.search_max_events)))
+        scale = min(level.scale, c.search_scale)
+        ratio = scale / level.scale
+        h, w = self.shape
+        m = c.canvas_margin_px
+        shape = (max(1, int(np.ceil((h + 2 * m) * scale))), max(1, int(np.ceil((w + 2 * m) * scale))))
+        sel = slice(None, None, stride)
+        sampler = PatchSampler(level.sampler.idx[sel], level.sampler.wts[sel], level.sampler.num_patches)
+        sub = _Level(level.grid, scale, self._loss(shape), (level.x[sel] + 0.5) * ratio - 0.5,
+                     (level.y[sel] + 0.5) * ratio - 0.5, level.tau[sel], level.pol[sel], sampler)
+        return sub, self._owner(level)[sel]
+
     def _search(self, level: _Level, counter, flows: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Per-patch scores (:meth:`_patch_scores`) of constant flows: a grid of ``search_steps`` x
         ``search_steps`` flows within +-``search_range_px`` unless ``flows`` (K, 2) are given.
@@ -316,18 +335,9 @@ class PatchFlowSolver:
         if flows is None:
             offsets = np.linspace(-c.search_range_px, c.search_range_px, c.search_steps)
             flows = np.array([(du, dv) for dv in offsets for du in offsets])
-        stride = max(1, int(np.ceil(level.x.shape[0] / c.search_max_events)))
-        # scored on a canvas at most search_scale of full resolution: it stays in cache
-        scale = min(level.scale, c.search_scale)
-        ratio = scale / level.scale
-        h, w = self.shape
-        m = c.canvas_margin_px
-        shape = (max(1, int(np.ceil((h + 2 * m) * scale))), max(1, int(np.ceil((w + 2 * m) * scale))))
-        sub = _Level(level.grid, scale, self._loss(shape), (level.x[::stride] + 0.5) * ratio - 0.5,
-                     (level.y[::stride] + 0.5) * ratio - 0.5, level.tau[::stride], level.pol[::stride],
-                     level.sampler)
+        sub, owner = self._scoring_level(level)
         ones = np.ones(sub.x.shape[0])
-        scores = self._patch_scores(sub, flows[:, :1] * ones, flows[:, 1:] * ones, self._owner(level)[::stride])
+        scores = self._patch_scores(sub, flows[:, :1] * ones, flows[:, 1:] * ones, owner)
         counter[0] += flows.shape[0]
         return flows, scores
 
@@ -337,11 +347,11 @@ class PatchFlowSolver:
         scores ``search_min_gain`` (relative) better than the patch's current flow."""
         c = self.config
         gh, gw = level.grid.grid_shape
-        owner = self._owner(level)
-        current = self._patch_scores(level, *level.sampler.flow(params), owner)[0]
+        enough = np.bincount(self._owner(level), minlength=gh * gw) >= c.search_min_events
+        sub, owner = self._scoring_level(level)
+        current = self._patch_scores(sub, *sub.sampler.flow(params), owner)[0]
         counter[0] += 1
         best = np.argmin(scores, axis=0)
-        enough = np.bincount(owner, minlength=gh * gw) >= c.search_min_events
         switch = enough & (scores[best, np.arange(gh * gw)] < current * (1.0 - c.search_min_gain))
         out = params.reshape(2, gh * gw).copy()
         out[:, switch] = flows[best[switch]].T
@@ -350,9 +360,8 @@ class PatchFlowSolver:
     def _start(self, levels: list[_Level], counter) -> tuple[np.ndarray, int]:
         """Initial parameters of the first patch grid, and the iterations spent to find them.
 
-        The global flow is the searched flow that scores best over the whole image, refined by L-BFGS
-        at level 0 (and replaced by the refinement from zero flow where that is better: a window
-        without motion); then every patch of the first grid may switch to its own best searched flow
+        The global flow is the searched flow (the grid includes zero) that scores best over the whole
+        image, refined by L-BFGS at level 0; then every patch of the first grid may switch to its own best searched flow
         (:meth:`_switch`), so a scene with several motions is not pulled to their average.
         """
         c = self.config
@@ -361,14 +370,11 @@ class PatchFlowSolver:
             glob, _, it = self._minimize(levels[0], np.zeros(2), counter)
             return first.grid.resample_from(levels[0].grid, glob), it
         flows, scores = self._search(first, counter)
-        glob, value, it = self._minimize(levels[0], flows[np.argmin(scores.sum(axis=1))], counter)
-        zero, zero_value, it0 = self._minimize(levels[0], np.zeros(2), counter)
-        if zero_value < value:
-            glob = zero
+        glob, _, it = self._minimize(levels[0], flows[np.argmin(scores.sum(axis=1))], counter)
         params = first.grid.resample_from(levels[0].grid, glob)
         if len(levels) > 1:
             params = self._switch(first, params, flows, scores, counter)
-        return params, it + it0
+        return params, it
 
     def solve(self, events: Events, t0_s: float, t1_s: float) -> FlowResult:
         """Solve one window ``[t0_s, t1_s)`` of ``events`` (already sliced to the window).
@@ -412,8 +418,8 @@ class PatchFlowSolver:
         sizes = [float(max(h, w))] + [float(s) for s in c.coarse_patch_sizes] + [float(c.patch_size)]
         grids = [PatchGrid(self.shape, sizes[0], "constant")]
         grids += [PatchGrid(self.shape, s, c.model) for s in sizes[1:]]
-        levels = [self._make_level(g, s, x, y, tau, pol, c.max_events_coarse if s < 1 else None)
-                  for g, s in zip(grids, c.level_scales, strict=True)]
+        levels = [self._make_level(g, s, x, y, tau, pol, m or None)
+                  for g, s, m in zip(grids, c.level_scales, c.level_max_events, strict=True)]
         for i, level in enumerate(levels):
             level.index = i
         full = levels[-1]

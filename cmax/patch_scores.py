@@ -19,60 +19,52 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from .loss_kernels import _cell
+from .loss_kernels import _cell, _splat_pass
 
 __all__ = ["patch_scores"]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _scores_kernel(x, y, tau, pol, u, v, owner, num_patches, height, width, eps):
     k_fields, n = u.shape
     hw = height * width
-    ws = np.zeros(4 * hw)  # interleaved (S1, St) per (polarity, pixel) cell
+    s1 = np.zeros(2 * hw)
+    st = np.zeros(2 * hw)
     touched = np.empty(min(4 * n, 2 * hw), dtype=np.int64)
+    qs = np.empty(n, np.int64)
+    fxs = np.empty(n)
+    fys = np.empty(n)
     out = np.zeros((k_fields, num_patches))
     for k in range(k_fields):
-        nt = 0
-        for i in range(n):
-            dt = 0.5 - tau[i]
-            x0, y0, fx, fy = _cell(x[i] + dt * u[k, i], y[i] + dt * v[k, i])
-            base = pol[i] * hw
-            for c in range(4):
-                xx = x0 + (c & 1)
-                yy = y0 + (c >> 1)
-                if xx < 0 or xx >= width or yy < 0 or yy >= height:
-                    continue
-                w = (fx if (c & 1) else 1.0 - fx) * (fy if (c >> 1) else 1.0 - fy)
-                if w <= 0.0:
-                    continue
-                q = 2 * (base + yy * width + xx)
-                if ws[q] == 0.0:
-                    touched[nt] = q
-                    nt += 1
-                ws[q] += w
-                ws[q + 1] += w * tau[i]
+        nt = _splat_pass(x, y, tau, pol, u[k], v[k], 0.5, height, width, s1, st, touched, qs, fxs, fys)
         for j in range(nt):  # per cell: T^2 / S1, the share of one unit of weight
             q = touched[j]
-            t = ws[q + 1] / (ws[q] + eps)
-            ws[q + 1] = t * t / ws[q]
+            t = st[q] / (s1[q] + eps)
+            st[q] = t * t / s1[q]
         for i in range(n):
-            dt = 0.5 - tau[i]
-            x0, y0, fx, fy = _cell(x[i] + dt * u[k, i], y[i] + dt * v[k, i])
-            base = pol[i] * hw
-            acc = 0.0
-            for c in range(4):
-                xx = x0 + (c & 1)
-                yy = y0 + (c >> 1)
-                if xx < 0 or xx >= width or yy < 0 or yy >= height:
-                    continue
-                w = (fx if (c & 1) else 1.0 - fx) * (fy if (c >> 1) else 1.0 - fy)
-                if w > 0.0:
-                    acc += w * ws[2 * (base + yy * width + xx) + 1]
+            q = qs[i]
+            if q >= 0:  # all four corners inside: the cell and fractions of the splat pass
+                fx = fxs[i]
+                fy = fys[i]
+                q2 = q + width
+                acc = ((1.0 - fx) * ((1.0 - fy) * st[q] + fy * st[q2])
+                       + fx * ((1.0 - fy) * st[q + 1] + fy * st[q2 + 1]))
+            else:
+                dt = 0.5 - tau[i]
+                x0, y0, fx, fy = _cell(x[i] + dt * u[k, i], y[i] + dt * v[k, i])
+                base = pol[i] * hw
+                acc = 0.0
+                for c in range(4):
+                    xx = x0 + (c & 1)
+                    yy = y0 + (c >> 1)
+                    if xx < 0 or xx >= width or yy < 0 or yy >= height:
+                        continue
+                    acc += (fx if (c & 1) else 1.0 - fx) * (fy if (c >> 1) else 1.0 - fy) * st[base + yy * width + xx]
             out[k, owner[i]] += acc
         for j in range(nt):
             q = touched[j]
-            ws[q] = 0.0
-            ws[q + 1] = 0.0
+            s1[q] = 0.0
+            st[q] = 0.0
     return out
 
 

@@ -58,8 +58,8 @@ def test_zero_motion_gives_zero_flow(solver, windows):
 
 
 # Issue targets: piecewise and rotational flow <= 5 %, an object over a background <= 10 %.
-# Measured with the default configuration (seeds 3 and 7): piecewise 6.3 / 6.8 %, rotation 7.2 / 6.0 %,
-# object 8.8 / 8.8 %. The first two bounds guard against regressions until the target is met.
+# Measured with the default configuration (seeds 3 and 7): piecewise 5.6 / 7.0 %, rotation 6.9 / 6.2 %,
+# object 9.2 / 8.6 %. The first two bounds guard against regressions until the target is met.
 @pytest.mark.parametrize("scene,bound", [("piecewise", 0.09), ("rotation", 0.09), ("object", 0.10)])
 def test_multi_motion_scenes_regression_bounds(solver, windows, scene, bound):
     win = windows[scene]
