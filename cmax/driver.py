@@ -40,7 +40,6 @@ import multiprocessing
 import os
 import shutil
 import sys
-import tempfile
 import time
 import warnings
 from collections.abc import Callable
@@ -53,6 +52,7 @@ from typing import Protocol
 import numpy as np
 from tqdm import tqdm
 
+from .atomic import atomic_path, write_text_atomic
 from .events import Events, EventsError
 from .result_file import ResultFileError, ResultWriter, WindowRecord, read_result, to_jsonable
 
@@ -264,15 +264,8 @@ def _write_part(parts: Path, k: int, record: WindowRecord) -> None:
     arrays["status"] = np.asarray(record.status, dtype=np.str_)
     for name, value in record.extras.items():
         arrays[f"extra.{name}"] = np.asarray(value)
-    fd, tmp = tempfile.mkstemp(prefix=f".{k:07d}.", suffix=".tmp", dir=parts)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez_compressed(fh, **arrays)
-        os.replace(tmp, _part_path(parts, k))
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_path(_part_path(parts, k)) as tmp, open(tmp, "wb") as fh:
+        np.savez_compressed(fh, **arrays)
 
 
 def _read_part(path: Path) -> WindowRecord:
@@ -477,10 +470,7 @@ def run_windows(solver: Callable, source: EventSource, windows, out: str | os.Pa
                                   f"{_mismatch(old, manifest)}); use overwrite")
     if not parts.exists():
         parts.mkdir(parents=True)
-        fd, tmp = tempfile.mkstemp(prefix=".manifest.", suffix=".tmp", dir=parts)
-        with os.fdopen(fd, "w") as fh:
-            json.dump(manifest, fh)
-        os.replace(tmp, manifest_path)
+        write_text_atomic(manifest_path, json.dumps(manifest))
 
     done_ks = set()
     for k, w in enumerate(windows):

@@ -34,12 +34,13 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import h5py
 import numpy as np
+
+from .atomic import commit_temp, discard_temp, make_temp
 
 __all__ = [
     "FORMAT_NAME",
@@ -195,9 +196,7 @@ class ResultWriter:
                 raise ResultFileError(f"extra array name {name!r} is reserved or invalid")
             self.extra_specs[name] = (tuple(int(s) for s in shape), np.dtype(dtype))
         self._written = np.zeros(k, dtype=bool)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd, self._tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=self.path.parent)
-        os.close(fd)
+        self._tmp = make_temp(self.path)
         try:
             self._f = h5py.File(self._tmp, "w")
             self._create(fill or {})
@@ -264,7 +263,7 @@ class ResultWriter:
             self.abort()
             raise ResultFileError(f"{self.path}: windows {missing[:10].tolist()} were never written")
         self._f.close()
-        os.replace(self._tmp, self.path)
+        commit_temp(self._tmp, self.path)
         self._tmp = None
         return self.path
 
@@ -273,8 +272,7 @@ class ResultWriter:
         f = getattr(self, "_f", None)
         if f is not None and f.id.valid:
             f.close()
-        if self._tmp is not None and os.path.exists(self._tmp):
-            os.unlink(self._tmp)
+        discard_temp(self._tmp)
         self._tmp = None
 
     def __enter__(self) -> ResultWriter:

@@ -19,14 +19,13 @@ PyYAML is not a dependency: :func:`read_camchain` parses the simple YAML subset 
 
 from __future__ import annotations
 
-import os
 import re
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from cmax.atomic import atomic_path
 from cmax.events import Events
 
 __all__ = [
@@ -403,16 +402,8 @@ def read_rectification_maps(folder, scene: str, *,
 
 
 def _write_text_atomic(path: Path, write) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            write(f)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_path(path) as tmp, open(tmp, "w") as f:
+        write(f)
 
 
 def write_rectification_maps(folder, scene: str, left_x, left_y, right_x=None, right_y=None) -> list[Path]:

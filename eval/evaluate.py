@@ -76,13 +76,13 @@ import math
 import os
 import re
 import shutil
-import tempfile
 import warnings
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
+from cmax.atomic import write_text_atomic
 from cmax.events import EventsError
 from cmax.result_file import ResultFileError, read_result, read_window_flow
 from eval.flow_gt import FlowGTError, propagate_flow_gt
@@ -163,17 +163,7 @@ def _clean(value):
 
 
 def _write_json_atomic(path: Path, obj) -> None:
-    text = json.dumps(_clean(obj), indent=1, allow_nan=False)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text + "\n")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    write_text_atomic(path, json.dumps(_clean(obj), indent=1, allow_nan=False) + "\n")
 
 
 def _file_id(path: Path) -> dict:
@@ -462,9 +452,7 @@ class _Parts:
                 self.records[int(rec["k"])] = rec
                 good.append(line)
         # rewrite without broken lines, so appends start on a fresh line
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text("".join(g + "\n" for g in good))
-        os.replace(tmp, path)
+        write_text_atomic(path, "".join(g + "\n" for g in good))
 
     def add(self, rec: dict) -> None:
         self.records[int(rec["k"])] = rec

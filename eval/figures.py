@@ -16,11 +16,11 @@ Flows are displacements in pixels (2, H, W) = (dx, dy); positions in metres (N, 
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from cmax.atomic import atomic_path
 from eval.colors import color_wheel_image, flow_to_rgb
 from eval.figures_solve import warped_event_image
 
@@ -53,16 +53,9 @@ def save_figure_png(fig, path: str | os.PathLike, dpi: int = 110) -> Path:
     then close it. Returns the path."""
     plt = _pyplot()
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
-        with os.fdopen(fd, "wb") as fh:
+        with atomic_path(path) as tmp, open(tmp, "wb") as fh:
             fig.savefig(fh, format="png", dpi=dpi)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
     finally:
         plt.close(fig)
     return path

@@ -14,11 +14,11 @@ the whole image.
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from cmax.atomic import atomic_path
 from cmax.events import Events
 from cmax.loss_kernels import splat
 from cmax.result_file import SolveResult
@@ -112,16 +112,9 @@ def save_solve_figure(path: str | os.PathLike, source, result: SolveResult,
     fig.suptitle("Image of warped events: before / after the solve", fontsize=10)
     fig.tight_layout()
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
-        with os.fdopen(fd, "wb") as fh:
+        with atomic_path(path) as tmp, open(tmp, "wb") as fh:
             fig.savefig(fh, format="png", dpi=110)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
     finally:
         plt.close(fig)
     return path

@@ -27,13 +27,13 @@ event: it holds the last event before frame ``i`` and misses the last one before
 from __future__ import annotations
 
 import os
-import tempfile
 import warnings
 from pathlib import Path
 
 import h5py
 import numpy as np
 
+from cmax.atomic import atomic_path
 from cmax.events import Events, EventsError, from_mvsec
 
 __all__ = [
@@ -459,10 +459,7 @@ def write_mvsec_data(path: str | os.PathLike, cameras: dict[str, dict],
                                    f"{stamps.shape}")
         imu_map[cam_name] = (values, stamps)
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         with h5py.File(tmp, "w") as f:
             for name, (ev, img, ts, size) in checked.items():
                 g = f.create_group(f"davis/{name}")
@@ -480,9 +477,4 @@ def write_mvsec_data(path: str | os.PathLike, cameras: dict[str, dict],
                 if name in imu_map:
                     g.create_dataset("imu", data=imu_map[name][0])
                     g.create_dataset("imu_ts", data=imu_map[name][1])
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
     return path

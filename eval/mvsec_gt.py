@@ -22,12 +22,12 @@ one frame per call, so memory stays flat on long sequences. EV-FlowNet's ``<seq>
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import h5py
 import numpy as np
+
+from cmax.atomic import atomic_path
 
 __all__ = [
     "GT_PREFIX",
@@ -132,11 +132,7 @@ def write_mvsec_gt(path, *, depth_image_rect, depth_image_rect_ts, pose, pose_ts
         datasets["blended_image_rect"] = blended
         datasets["blended_image_rect_ts"] = depth_ts
 
-    folder = path.parent if str(path.parent) else Path(".")
-    folder.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         with h5py.File(tmp, "w") as f:
             group = f.require_group(GT_PREFIX)
             for key, arr in datasets.items():
@@ -144,11 +140,6 @@ def write_mvsec_gt(path, *, depth_image_rect, depth_image_rect_ts, pose, pose_ts
                     group.create_dataset(key, data=arr, chunks=(1,) + arr.shape[1:], compression="lzf")
                 else:
                     group.create_dataset(key, data=arr)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
     return path
 
 
