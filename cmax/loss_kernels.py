@@ -53,6 +53,22 @@ __all__ = [
 
 
 @njit(cache=True, inline="always")
+def _corner(x0, y0, fx, fy, c, height, width):
+    """Corner ``c`` (0: (x0, y0), 1: (x0 + 1, y0), 2: (x0, y0 + 1), 3: (x0 + 1, y0 + 1)) of a point's
+    cell: its flat pixel index (-1 outside the image), its bilinear weight, and the weight's
+    derivatives with respect to the point's x and y."""
+    dx = c & 1
+    dy = c >> 1
+    xx = x0 + dx
+    yy = y0 + dy
+    wx = fx if dx else 1.0 - fx
+    wy = fy if dy else 1.0 - fy
+    if xx < 0 or xx >= width or yy < 0 or yy >= height:
+        return -1, 0.0, 0.0, 0.0
+    return yy * width + xx, wx * wy, (wy if dx else -wy), (wx if dy else -wx)
+
+
+@njit(cache=True, inline="always")
 def _cell(xw, yw):
     x0 = np.floor(xw)
     y0 = np.floor(yw)
@@ -133,14 +149,10 @@ def _splat_pass(x, y, tau, pol, u, v, tr, height, width, s1, st, touched, qs, fx
             x0, y0, fx, fy = _cell(x[i] + dt * u[i], y[i] + dt * v[i])
             base = pol[i] * hw
             for c in range(4):
-                xx = x0 + (c & 1)
-                yy = y0 + (c >> 1)
-                if xx < 0 or xx >= width or yy < 0 or yy >= height:
+                q, w, _, _ = _corner(x0, y0, fx, fy, c, height, width)
+                if q < 0 or w <= 0.0:
                     continue
-                w = (fx if (c & 1) else 1.0 - fx) * (fy if (c >> 1) else 1.0 - fy)
-                if w <= 0.0:
-                    continue
-                q = base + yy * width + xx
+                q += base
                 if s1[q] == 0.0:
                     touched[nt] = q
                     nt += 1
@@ -211,18 +223,12 @@ def _ts_loss_kernel(x, y, tau, pol, u, v, tau_refs, height, width, eps, normaliz
                     gx = 0.0
                     gy = 0.0
                     for c in range(4):
-                        xx = x0 + (c & 1)
-                        yy = y0 + (c >> 1)
-                        if xx < 0 or xx >= width or yy < 0 or yy >= height:
+                        q, _, dwx, dwy = _corner(x0, y0, fx, fy, c, height, width)
+                        if q < 0:
                             continue
-                        q = base + yy * width + xx
-                        g = s1[q] * ti + st[q]
-                        wx = fx if (c & 1) else 1.0 - fx
-                        wy = fy if (c >> 1) else 1.0 - fy
-                        sx = 1.0 if (c & 1) else -1.0
-                        sy = 1.0 if (c >> 1) else -1.0
-                        gx += g * sx * wy
-                        gy += g * sy * wx
+                        g = s1[base + q] * ti + st[base + q]
+                        gx += g * dwx
+                        gy += g * dwy
                 gu[i] += gx * dt * inv_z
                 gv[i] += gy * dt * inv_z
         # (e) leave the workspace zeroed
@@ -243,14 +249,10 @@ def _ts_images_kernel(x, y, tau, pol, u, v, tau_ref, height, width, eps):
         x0, y0, fx, fy = _cell(x[i] + dt * u[i], y[i] + dt * v[i])
         base = pol[i] * hw
         for c in range(4):
-            xx = x0 + (c & 1)
-            yy = y0 + (c >> 1)
-            if xx < 0 or xx >= width or yy < 0 or yy >= height:
-                continue
-            w = (fx if (c & 1) else 1.0 - fx) * (fy if (c >> 1) else 1.0 - fy)
-            q = base + yy * width + xx
-            s1[q] += w
-            st[q] += w * tau[i]
+            q, w, _, _ = _corner(x0, y0, fx, fy, c, height, width)
+            if q >= 0:
+                s1[base + q] += w
+                st[base + q] += w * tau[i]
     return s1.reshape((2, height, width)), (st / (s1 + eps)).reshape((2, height, width))
 
 
@@ -262,12 +264,9 @@ def _splat_kernel(xw, yw, channel, weight, num_channels, height, width):
         x0, y0, fx, fy = _cell(xw[i], yw[i])
         base = channel[i] * hw
         for c in range(4):
-            xx = x0 + (c & 1)
-            yy = y0 + (c >> 1)
-            if xx < 0 or xx >= width or yy < 0 or yy >= height:
-                continue
-            w = (fx if (c & 1) else 1.0 - fx) * (fy if (c >> 1) else 1.0 - fy)
-            img[base + yy * width + xx] += w * weight[i]
+            q, w, _, _ = _corner(x0, y0, fx, fy, c, height, width)
+            if q >= 0:
+                img[base + q] += w * weight[i]
     return img.reshape((num_channels, height, width))
 
 
@@ -284,15 +283,10 @@ def _splat_vjp_kernel(xw, yw, channel, weight, grad_img, height, width):
         gx = 0.0
         gy = 0.0
         for c in range(4):
-            xx = x0 + (c & 1)
-            yy = y0 + (c >> 1)
-            if xx < 0 or xx >= width or yy < 0 or yy >= height:
-                continue
-            g = gflat[base + yy * width + xx]
-            wx = fx if (c & 1) else 1.0 - fx
-            wy = fy if (c >> 1) else 1.0 - fy
-            gx += g * (1.0 if (c & 1) else -1.0) * wy
-            gy += g * (1.0 if (c >> 1) else -1.0) * wx
+            q, _, dwx, dwy = _corner(x0, y0, fx, fy, c, height, width)
+            if q >= 0:
+                gx += gflat[base + q] * dwx
+                gy += gflat[base + q] * dwy
         gx_out[i] = gx * weight[i]
         gy_out[i] = gy * weight[i]
     return gx_out, gy_out
@@ -309,12 +303,9 @@ def _sample_kernel(image, xw, yw, channel, height, width):
         base = channel[i] * hw
         acc = 0.0
         for c in range(4):
-            xx = x0 + (c & 1)
-            yy = y0 + (c >> 1)
-            if xx < 0 or xx >= width or yy < 0 or yy >= height:
-                continue
-            w = (fx if (c & 1) else 1.0 - fx) * (fy if (c >> 1) else 1.0 - fy)
-            acc += w * flat[base + yy * width + xx]
+            q, w, _, _ = _corner(x0, y0, fx, fy, c, height, width)
+            if q >= 0:
+                acc += w * flat[base + q]
         out[i] = acc
     return out
 

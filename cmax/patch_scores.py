@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from .loss_kernels import _cell, _splat_pass
+from .loss_kernels import _cell, _corner, _splat_pass
 
 __all__ = ["patch_scores"]
 
@@ -55,11 +55,9 @@ def _scores_kernel(x, y, tau, pol, u, v, owner, num_patches, height, width, eps)
                 base = pol[i] * hw
                 acc = 0.0
                 for c in range(4):
-                    xx = x0 + (c & 1)
-                    yy = y0 + (c >> 1)
-                    if xx < 0 or xx >= width or yy < 0 or yy >= height:
-                        continue
-                    acc += (fx if (c & 1) else 1.0 - fx) * (fy if (c >> 1) else 1.0 - fy) * st[base + yy * width + xx]
+                    q, w, _, _ = _corner(x0, y0, fx, fy, c, height, width)
+                    if q >= 0:
+                        acc += w * st[base + q]
             out[k, owner[i]] += acc
         for j in range(nt):
             q = touched[j]
