@@ -46,41 +46,29 @@ def _emit(L0, L1, idx, t0, t1, Lref, last_t, Con, Coff, refractory, width, ox, o
         b = L1[j]
         slope = b - a
         if b - Lref[i] >= Con[i]:
+            sign = 1
             c = Con[i]
-            while b - Lref[i] >= c:
-                lev = Lref[i] + c
-                Lref[i] = lev
-                tau = (lev - a) / slope if slope != 0.0 else 1.0
-                if tau < 0.0:
-                    tau = 0.0
-                elif tau > 1.0:
-                    tau = 1.0
-                te = t0 + tau * dt
-                if te - last_t[i] >= refractory:
-                    last_t[i] = te
-                    ox[n] = i % width
-                    oy[n] = i // width
-                    ot[n] = te
-                    op[n] = 1
-                    n += 1
         elif Lref[i] - b >= Coff[i]:
+            sign = -1
             c = Coff[i]
-            while Lref[i] - b >= c:
-                lev = Lref[i] - c
-                Lref[i] = lev
-                tau = (lev - a) / slope if slope != 0.0 else 1.0
-                if tau < 0.0:
-                    tau = 0.0
-                elif tau > 1.0:
-                    tau = 1.0
-                te = t0 + tau * dt
-                if te - last_t[i] >= refractory:
-                    last_t[i] = te
-                    ox[n] = i % width
-                    oy[n] = i // width
-                    ot[n] = te
-                    op[n] = -1
-                    n += 1
+        else:
+            continue
+        while sign * (b - Lref[i]) >= c:  # every threshold crossed in this step, in order
+            lev = Lref[i] + sign * c
+            Lref[i] = lev
+            tau = (lev - a) / slope if slope != 0.0 else 1.0
+            if tau < 0.0:
+                tau = 0.0
+            elif tau > 1.0:
+                tau = 1.0
+            te = t0 + tau * dt
+            if te - last_t[i] >= refractory:
+                last_t[i] = te
+                ox[n] = i % width
+                oy[n] = i // width
+                ot[n] = te
+                op[n] = sign
+                n += 1
     return n
 
 
