@@ -86,7 +86,7 @@ class PatchFlowConfig:
     search_levels: further levels (indices into the levels; 1 is the first patch grid, always
         searched) whose patches may switch to a searched flow: small objects show only on finer grids.
     propagation_rounds: on every finer grid, rounds in which a patch may take a neighbour's flow
-        (0 disables it).
+        (0 disables it); propagation_max_events: events it scores (0 = all; on the search canvas).
     """
 
     patch_size: int = 16
@@ -114,6 +114,7 @@ class PatchFlowConfig:
     search_min_gain: float = 0.02
     search_levels: tuple[int, ...] = (2,)
     propagation_rounds: int = 2
+    propagation_max_events: int = 15000
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:
@@ -286,7 +287,7 @@ class PatchFlowSolver:
         """
         c = self.config
         gh, gw = level.grid.grid_shape
-        owner = self._owner(level)
+        level, owner = self._scoring_level(level, c.propagation_max_events)
         p = params.copy()
         for _ in range(c.propagation_rounds):
             fields = [p]
@@ -309,12 +310,12 @@ class PatchFlowSolver:
             p = stacked[choice, :, np.arange(gh * gw)].T.reshape(p.shape)
         return p
 
-    def _scoring_level(self, level: _Level) -> tuple[_Level, np.ndarray]:
-        """``level``'s events for the discrete scores: at most ``search_max_events`` of them (stride
-        subsample), on a canvas at most ``search_scale`` of full resolution (it stays in cache);
-        and the patch each belongs to."""
+    def _scoring_level(self, level: _Level, max_events: int) -> tuple[_Level, np.ndarray]:
+        """``level``'s events for the discrete scores: at most ``max_events`` of them (stride
+        subsample; 0 = all), on a canvas at most ``search_scale`` of full resolution (it stays in
+        cache); and the patch each belongs to."""
         c = self.config
-        stride = max(1, int(np.ceil(level.x.shape[0] / c.search_max_events)))
+        stride = max(1, int(np.ceil(level.x.shape[0] / max_events))) if max_events else 1
         scale = min(level.scale, c.search_scale)
         ratio = scale / level.scale
         h, w = self.shape
@@ -335,7 +336,7 @@ class PatchFlowSolver:
         if flows is None:
             offsets = np.linspace(-c.search_range_px, c.search_range_px, c.search_steps)
             flows = np.array([(du, dv) for dv in offsets for du in offsets])
-        sub, owner = self._scoring_level(level)
+        sub, owner = self._scoring_level(level, self.config.search_max_events)
         ones = np.ones(sub.x.shape[0])
         scores = self._patch_scores(sub, flows[:, :1] * ones, flows[:, 1:] * ones, owner)
         counter[0] += flows.shape[0]
@@ -348,7 +349,7 @@ class PatchFlowSolver:
         c = self.config
         gh, gw = level.grid.grid_shape
         enough = np.bincount(self._owner(level), minlength=gh * gw) >= c.search_min_events
-        sub, owner = self._scoring_level(level)
+        sub, owner = self._scoring_level(level, self.config.search_max_events)
         current = self._patch_scores(sub, *sub.sampler.flow(params), owner)[0]
         counter[0] += 1
         best = np.argmin(scores, axis=0)
