@@ -301,44 +301,47 @@ def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Resu
             raise TableError(f"{path}: cannot read ({exc})") from exc
         if not isinstance(data, dict):
             raise TableError(f"{path}: top level must be an object")
-        method = str(data.get("method") or path.parent.name)
-        if "sequence" not in data:
-            raise TableError(f"{path}: missing key 'sequence'")
-        seq = str(data["sequence"])
-        if "sequence_metrics" in data:
-            if "dt" not in data:
-                raise TableError(f"{path}: missing key 'dt'")
-            dt = int(data["dt"])
-            m = data["sequence_metrics"]
-            for key in ("aee", "outlier_pct"):
-                if key not in m:
-                    raise TableError(f"{path}: missing key 'sequence_metrics/{key}'")
-            key = ("flow", method, seq, dt)
-            if key in seen:
-                raise TableError(f"{path}: {method} / {seq} / dt={dt} already given by {seen[key]}")
-            seen[key] = path
-            proto = (data.get("protocol") or {}).get("name")
-            if proto:
-                protocols.setdefault(proto, path)
-            row = flow.setdefault(method, FlowRow(method, protocol=proto))
-            if row.protocol != proto and not allow_mixed_protocols:
-                raise TableError(f"{path}: method {method} mixes protocols {row.protocol!r} and {proto!r}")
-            row.results[(seq, dt)] = (float(m["aee"]), float(m["outlier_pct"]))
-        if "egomotion" in data:
-            e = data["egomotion"]
-            key = ("ego", method, seq)
-            if key in seen:
-                raise TableError(f"{path}: egomotion of {method} / {seq} already given by {seen[key]}")
-            seen[key] = path
-            row_e = ego.setdefault(method, EgomotionRow(method, arre_norm=e.get("arre_norm")))
-            row_e.results[seq] = (float(e["arpe_deg"]), float(e["arre_rad"]))
-        if "depth" in data:
-            key = ("depth", method, seq)
-            if key in seen:
-                raise TableError(f"{path}: depth of {method} / {seq} already given by {seen[key]}")
-            seen[key] = path
-            row_d = depth.setdefault(method, DepthRow(method))
-            row_d.results[seq] = {int(float(c)): float(v) for c, v in data["depth"].items()}
+        try:
+            method = str(data.get("method") or path.parent.name)
+            if "sequence" not in data:
+                raise TableError(f"{path}: missing key 'sequence'")
+            seq = str(data["sequence"])
+            if "sequence_metrics" in data:
+                if "dt" not in data:
+                    raise TableError(f"{path}: missing key 'dt'")
+                dt = int(data["dt"])
+                m = data["sequence_metrics"]
+                for key in ("aee", "outlier_pct"):
+                    if key not in m:
+                        raise TableError(f"{path}: missing key 'sequence_metrics/{key}'")
+                key = ("flow", method, seq, dt)
+                if key in seen:
+                    raise TableError(f"{path}: {method} / {seq} / dt={dt} already given by {seen[key]}")
+                seen[key] = path
+                proto = (data.get("protocol") or {}).get("name")
+                if proto:
+                    protocols.setdefault(proto, path)
+                row = flow.setdefault(method, FlowRow(method, protocol=proto))
+                if row.protocol != proto and not allow_mixed_protocols:
+                    raise TableError(f"{path}: method {method} mixes protocols {row.protocol!r} and {proto!r}")
+                row.results[(seq, dt)] = (float(m["aee"]), float(m["outlier_pct"]))
+            if "egomotion" in data:
+                e = data["egomotion"]
+                key = ("ego", method, seq)
+                if key in seen:
+                    raise TableError(f"{path}: egomotion of {method} / {seq} already given by {seen[key]}")
+                seen[key] = path
+                row_e = ego.setdefault(method, EgomotionRow(method, arre_norm=e.get("arre_norm")))
+                row_e.results[seq] = (float(e["arpe_deg"]), float(e["arre_rad"]))
+            if "depth" in data:
+                key = ("depth", method, seq)
+                if key in seen:
+                    raise TableError(f"{path}: depth of {method} / {seq} already given by {seen[key]}")
+                seen[key] = path
+                row_d = depth.setdefault(method, DepthRow(method))
+                row_d.results[seq] = {int(float(c)): float(v) for c, v in data["depth"].items()}
+        except (AttributeError, KeyError, TypeError, ValueError) as exc:  # a field of the wrong kind
+            raise TableError(f"{path}: bad or missing field ({type(exc).__name__}: {exc})") from exc
     if len(protocols) > 1 and not allow_mixed_protocols:
         where = ", ".join(f"{p} ({f})" for p, f in protocols.items())
         raise TableError(f"flow results use different protocols: {where}; evaluate with one protocol "

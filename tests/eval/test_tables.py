@@ -136,3 +136,20 @@ def test_write_text_atomic(tmp_path):
     assert path.read_text() == "hello\n"
     write_text_atomic(path, "again\n")
     assert path.read_text() == "again\n" and [p.name for p in path.parent.iterdir()] == ["t.md"]
+
+
+def test_bad_field_types_are_table_errors(tmp_path):
+    import json
+
+    from eval.tables import TableError, load_results
+
+    folder = tmp_path / "run"
+    folder.mkdir()
+    (folder / "metrics.json").write_text(json.dumps(
+        {"method": "m", "sequence": "s", "dt": 1, "sequence_metrics": {"aee": None, "outlier_pct": 1.0}}))
+    with pytest.raises(TableError, match="bad or missing field"):
+        load_results([folder])
+    (folder / "metrics.json").write_text(json.dumps(
+        {"method": "m", "sequence": "s", "egomotion": {"arpe_deg": 1.0}}))
+    with pytest.raises(TableError, match="arre_rad"):
+        load_results([folder])
