@@ -1,32 +1,36 @@
 """Per-patch optical flow for one window of events, by minimising the timestamp loss.
 
-Method (deterministic: no random start):
+Method (deterministic: no random start; the dither below is seeded):
 
 1. Time is normalised over the window, ``tau = (t - t0) / (t1 - t0)``; the solver works in pixels
    per window and returns pixels per second.
 2. **Continuity at zero flow.** On integer pixel coordinates the paper's average timestamp
    ``T = St / S1`` jumps when a warped event first spills weight into an empty pixel, so the loss is
-   discontinuous at zero flow and a gradient method never leaves it. The solver uses
-   ``T = St / (S1 + eps)`` with ``eps`` of a few hundredths of an event: a pixel that receives a
-   small weight ``w`` now has ``T ~ w tau / eps``, continuous in the flow, and the gradient sees the
-   blur. (A fixed, seeded sub-pixel ``dither`` of the coordinates is available as well; it is off by
-   default because it blurs the image and costs accuracy.)
+   discontinuous at zero flow and a gradient method never leaves it; worse, zero flow touches the
+   fewest pixels (one per event) and looks sharper than the true motion. The solver uses
+   ``T = St / (S1 + eps)`` with ``eps`` of a few hundredths of an event (a pixel receiving a small
+   weight ``w`` has ``T ~ w tau / eps``: continuous in the flow), and a fixed, seeded sub-pixel
+   dither of the coordinates (smaller at the fine levels, where it would blur).
 3. **No push-out.** Events are splatted into a canvas larger than the sensor by
-   ``canvas_margin_px`` on every side, so a flow cannot lower the loss by pushing events out of
-   the image; each level's loss is divided by a constant (its value's number of touched cells at zero
-   flow), which keeps the numbers near 1 without making the loss flat near zero flow, as a
-   per-evaluation count would.
-4. **Global search.** The loss landscape of a textured scene has a basin about one texture feature
-   wide, so a local method needs a start inside it. The global flow is searched on a grid of flows
-   on a strongly downscaled image; its best local minima are refined (L-BFGS) and kept as
-   candidates.
+   ``canvas_margin_px`` on every side and the flow is bounded by that margin, so no flow can lower
+   the loss by pushing events out of the image. Each level's loss is divided by a constant (its
+   number of touched cells at zero flow): the numbers stay near 1 without making the loss flat near
+   zero flow, as a per-evaluation count does.
+4. **Search.** The loss landscape of a textured scene has a basin about one texture feature wide,
+   so a local method needs a start inside it. A grid of constant flows is scored per patch of the
+   first (64 px) grid by :mod:`cmax.patch_scores` (each event's share of the squared average
+   timestamp of the cells it lands in, summed over the patch's own events: push-out proof); the best
+   over the image, refined by L-BFGS, is the global flow, and each patch with enough events switches
+   to its own best where that is clearly better, so several motions are not averaged. The 32 px grid
+   searches again (small objects only show there).
 5. **Coarse to fine.** Patch grids of decreasing size, each initialised from the coarser field at
-   its patch centres. On the first grid every patch also tries each global candidate on its own
-   events and keeps the best, so a scene with several motions is not pulled to their average.
-   Each level runs L-BFGS (scipy) on the analytic gradient of
-   ``L_time / Z + smooth_weight * L_smooth / num_patches`` with the Charbonnier smoothness of paper
-   eq. 9 between neighbouring patches (pixels per window). Coarse levels use a downscaled image and
-   a deterministic subsample of the events.
+   its patch centres; on each finer grid a patch may first take a neighbour's flow where that fits
+   its events better (a coarse grid blurs motion boundaries). Each level runs L-BFGS-B (scipy) on the
+   analytic gradient of ``L_time / Z + smooth_weight * L_smooth / num_patches`` with the Charbonnier
+   smoothness of paper eq. 9 between neighbouring patches (pixels per window). Coarse levels use a
+   downscaled image and a deterministic subsample of the events.
+6. **No motion.** A solution lowering the loss by less than ``min_improvement`` of its zero-flow
+   value is replaced by zero flow.
 """
 
 from __future__ import annotations
@@ -69,7 +73,8 @@ class PatchFlowConfig:
     eps: offset of the average-timestamp denominator, in units of one event's weight.
     canvas_margin_px: padding of the splatting canvas around the sensor (full-resolution pixels); the
         flow is bounded by it (pixels per window), so no event can leave the canvas.
-    dither: amplitude in pixels of a fixed sub-pixel dither of the coordinates (0: off); dither_seed.
+    dither: per level, the amplitude in pixels of a fixed, seeded sub-pixel dither of the coordinates
+        (0: off; finer at the fine levels, where it would blur); dither_seed: its seed.
     max_iter: L-BFGS iterations of each level; ftol: its relative tolerance on the loss.
     min_events: windows with fewer events are flagged ``too_few_events``.
     min_events_per_patch: finer grids are solved only while their patches hold, on average over the
@@ -99,7 +104,7 @@ class PatchFlowConfig:
     tau_refs: tuple[float, ...] = (0.0, 1.0)
     eps: float = 0.05
     canvas_margin_px: int = 48
-    dither: float = 0.7
+    dither: tuple[float, ...] = (0.7, 0.7, 0.5, 0.5)
     dither_seed: int = 0
     max_iter: tuple[int, ...] = (25, 25, 20, 15)
     ftol: float = 1e-6
@@ -134,7 +139,9 @@ class PatchFlowConfig:
             raise ValueError(f"level_max_events needs one entry per level ({len(self.level_scales)})")
         if min(self.max_iter) < 1 or min(self.level_max_events) < 0 or self.search_range_px < 0:
             raise ValueError("max_iter must be >= 1, level_max_events >= 0, search_range_px >= 0")
-        if not (self.eps >= 0 and self.smooth_weight >= 0 and self.smooth_eps > 0 and self.dither >= 0):
+        if len(self.dither) != len(self.level_scales):
+            raise ValueError(f"dither needs one entry per level ({len(self.level_scales)})")
+        if not (self.eps >= 0 and self.smooth_weight >= 0 and self.smooth_eps > 0 and min(self.dither) >= 0):
             raise ValueError("eps, smooth_weight and dither must be >= 0 and smooth_eps > 0")
         if self.canvas_margin_px <= 0:
             raise ValueError("canvas_margin_px must be > 0 (it also bounds the flow, px per window)")
@@ -153,7 +160,8 @@ class FlowResult:
     flow_px_per_s: (2, H, W) float32 dense flow (dx, dy) in pixels per second.
     patch_flow_px_per_s: (2, gh, gw) float32 per-patch parameters in pixels per second.
     loss_before / loss_after: the timestamp loss (smoothness excluded) at zero flow and at the
-        solution, full resolution, divided by the number of touched cells at zero flow.
+        solution, full resolution, with the largest dither, divided by the number of cells touched at
+        zero flow.
     iterations / evaluations: L-BFGS iterations and loss evaluations over all levels.
     """
 
@@ -408,24 +416,23 @@ class PatchFlowSolver:
             raise ValueError(f"events' sensor size {events.sensor_size} does not match the solver's {self.shape}")
 
         tau = (events.t - float(t0_s)) / duration
-        x = events.x.astype(np.float64)
-        y = events.y.astype(np.float64)
-        if c.dither > 0:
-            rng = np.random.default_rng(c.dither_seed)
-            x = x + (rng.random(n) - 0.5) * c.dither
-            y = y + (rng.random(n) - 0.5) * c.dither
+        rng = np.random.default_rng(c.dither_seed)
+        jx, jy = rng.random(n) - 0.5, rng.random(n) - 0.5
         pol = (events.p <= 0).astype(np.int64)
 
         sizes = [float(max(h, w))] + [float(s) for s in c.coarse_patch_sizes] + [float(c.patch_size)]
         grids = [PatchGrid(self.shape, sizes[0], "constant")]
         grids += [PatchGrid(self.shape, s, c.model) for s in sizes[1:]]
-        levels = [self._make_level(g, s, x, y, tau, pol, m or None)
-                  for g, s, m in zip(grids, c.level_scales, c.level_max_events, strict=True)]
+        levels = [self._make_level(g, s, events.x + jx * d, events.y + jy * d, tau, pol, m or None)
+                  for g, s, m, d in zip(grids, c.level_scales, c.level_max_events, c.dither, strict=True)]
         for i, level in enumerate(levels):
             level.index = i
-        full = levels[-1]
-        zeros = np.zeros(full.x.shape[0])
-        loss_before = float(full.time_loss(zeros, zeros, grad=False))
+        # the losses reported (and the no-motion test) are measured at full resolution with the
+        # largest dither: a finer dither makes zero flow on integer coordinates look artificially sharp
+        d = max(c.dither)
+        report = self._make_level(final_grid, 1.0, events.x + jx * d, events.y + jy * d, tau, pol, None)
+        zeros = np.zeros(report.x.shape[0])
+        loss_before = float(report.time_loss(zeros, zeros, grad=False))
 
         counter = [0]
         params, iterations = self._start(levels, counter)
@@ -446,8 +453,8 @@ class PatchFlowSolver:
         if solved is not final_grid and solved.grid_shape != final_grid.grid_shape:
             params = final_grid.resample_from(solved, params)
 
-        u, v = full.sampler.flow(params)
-        loss_after = float(full.time_loss(u, v, grad=False))
+        u, v = report.sampler.flow(params)
+        loss_after = float(report.time_loss(u, v, grad=False))
         if not loss_after < loss_before * (1.0 - c.min_improvement):
             # the motion does not explain the events better than no motion: report no motion
             params = np.zeros_like(params)

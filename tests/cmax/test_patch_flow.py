@@ -58,8 +58,8 @@ def test_zero_motion_gives_zero_flow(solver, windows):
 
 
 # Issue targets: piecewise and rotational flow <= 5 %, an object over a background <= 10 %.
-# Measured with the default configuration (seeds 3 and 7): piecewise 5.7 / 6.6 %, rotation 7.3 / 6.1 %,
-# object 9.1 / 8.8 %. The first two bounds guard against regressions until the target is met.
+# Measured with the default configuration (seeds 3 and 7): piecewise 5.1 / 6.2 %, rotation 7.1 / 5.5 %,
+# object 7.8 / 8.6 %. The first two bounds guard against regressions until the target is met.
 @pytest.mark.parametrize("scene,bound", [("piecewise", 0.09), ("rotation", 0.09), ("object", 0.10)])
 def test_multi_motion_scenes_regression_bounds(solver, windows, scene, bound):
     win = windows[scene]
@@ -202,7 +202,7 @@ def test_real_recording_lowers_the_loss_and_sharpens(solver):
         before = gaussian_filter(iwe(window.x, window.y, tau, 0 * u, 0 * v, 0.5, SHAPE), 1.0)
         after = gaussian_filter(iwe(window.x, window.y, tau, u, v, 0.5, SHAPE), 1.0)
         contrast.append(after.var() / before.var())
-    # measured over all 79 windows: loss lower on every one (by 9-23 %), smoothed contrast higher on
-    # 75 of 79, never lower than 0.97 of the zero-flow contrast (these ten: above 0.98)
+    # measured over all 79 windows: loss lower on every one (by 5-21 %), smoothed contrast higher on
+    # 75 of 79, never lower than 0.978 of the zero-flow contrast
     assert min(contrast) > 0.98
     assert np.median(contrast) > 1.0
