@@ -20,7 +20,8 @@ from pathlib import Path
 __all__ = ["BENCHMARKS", "main"]
 
 HERE = Path(__file__).resolve().parent
-BENCHMARKS = {"volume": "bench_volume.py", "loss": "bench_loss.py", "solver": "bench_solver.py"}
+BENCHMARKS = {"volume": "bench_volume.py", "loss": "bench_loss.py", "solver": "bench_solver.py",
+              "torch_loss": "bench_torch_loss.py"}
 
 
 def main() -> int:

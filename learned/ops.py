@@ -1,0 +1,310 @@
+"""The timestamp loss (Zhu et al. 2019, eqs. 5-8) as a torch op over the numba kernel of ``cmax``.
+
+The forward pass runs :class:`cmax.loss_kernels.TimestampLoss` (float64, on CPU, through numpy views
+of the tensors) once per sample of a batch and keeps the kernel's exact per-event gradient; the
+backward pass scales that gradient by the incoming gradient of each sample's loss. The op is
+registered with ``torch.library.custom_op`` (plus ``register_fake`` and ``register_autograd``), so
+``torch.compile`` traces around it (it is one opaque node in the graph) and ``torch.library.opcheck``
+passes.
+
+Definitions (see the ``cmax.loss_kernels`` docstring for the full statement):
+
+* ``x``, ``y``: (N,) event pixel coordinates (x = column); ``tau``: (N,) normalised time in [0, 1];
+  ``pol``: (N,) polarity channel, 0 positive / 1 negative (``cmax.loss_kernels.polarity_channel``);
+* ``u``, ``v``: (N,) per-event flow in **pixels per window**; the warp is
+  ``x' = x + (tau_ref - tau) u`` (eq. 4);
+* per sample, ``L = sum_refs sum_q (T_+(q)^2 + T_-(q)^2) / Z_ref`` with ``T = St / (S1 + eps)`` (eq. 5)
+  and ``Z_ref`` the number of (pixel, polarity) cells with weight when ``normalize`` (held constant in
+  the gradient), else 1.
+
+A batch is the concatenation of its samples' events with ``offsets`` (B + 1,) int64: sample ``b`` owns
+events ``offsets[b]:offsets[b + 1]`` (``offsets[0] = 0``, ``offsets[B] = N``; empty samples allowed,
+their loss is 0).
+
+Only (u, v) get a gradient (x, y, tau are data; their gradient is ``None``). The gradient is the
+kernel's: at a pixel boundary it is the one-sided derivative of ``floor`` (that of the cell the warped
+event lies in). Second derivatives are not supported.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from cmax.loss_kernels import TimestampLoss
+
+__all__ = [
+    "NumbaTimestampLoss",
+    "batched_timestamp_loss_op",
+    "concat_samples",
+    "offsets_from_sizes",
+    "reduce_losses",
+    "timestamp_loss_op",
+]
+
+_OP_NAME = "cmax_learned::timestamp_loss"
+_REDUCTIONS = ("mean", "sum", "none")
+
+_local = threading.local()  # one workspace (TimestampLoss) per thread and setting: not thread-safe
+
+
+def _kernel(height: int, width: int, tau_refs: Sequence[float], eps: float, normalize: bool) -> TimestampLoss:
+    cache = getattr(_local, "kernels", None)
+    if cache is None:
+        cache = _local.kernels = {}
+    key = (height, width, tuple(float(t) for t in tau_refs), float(eps), bool(normalize))
+    k = cache.get(key)
+    if k is None:
+        if len(cache) >= 16:  # bounded: drop the oldest setting
+            cache.pop(next(iter(cache)))
+        k = cache[key] = TimestampLoss((height, width), key[2], eps, normalize)
+    return k
+
+
+def _scratch(name: str, n: int) -> np.ndarray:
+    """A per-thread float64 buffer of ``n`` entries, reused between calls (fresh large arrays cost page
+    faults: about 1 ms per batch of 8 x 30k events)."""
+    bufs = getattr(_local, "scratch", None)
+    if bufs is None:
+        bufs = _local.scratch = {}
+    buf = bufs.get(name)
+    if buf is None or buf.shape[0] < n:
+        buf = bufs[name] = np.empty(max(n, 1))
+    return buf[:n]
+
+
+def _np64(t: Tensor, name: str) -> np.ndarray:
+    """A float64 contiguous numpy view of CPU tensor ``t`` (no copy when it is one), else a copy into the
+    thread's scratch buffer ``name`` (valid until the next call)."""
+    t = t.detach().cpu()
+    if t.dtype == torch.float64 and t.is_contiguous():
+        return t.numpy()
+    out = _scratch(name, t.shape[0])
+    out[:] = t.numpy() if t.dtype != torch.bfloat16 else t.float().numpy()
+    return out
+
+
+@torch.library.custom_op(_OP_NAME, mutates_args=())
+def _timestamp_loss_raw(x: Tensor, y: Tensor, tau: Tensor, pol: Tensor, u: Tensor, v: Tensor, offsets: Tensor,
+                        height: int, width: int, tau_refs: list[float], eps: float,
+                        normalize: bool, want_grad: bool = True) -> tuple[Tensor, Tensor, Tensor]:
+    """Per-sample losses (B,) and the per-event gradient (dL_b/du_i, dL_b/dv_i) (N,) each, where b is
+    the sample of event i; all in ``u``'s dtype and device (computed in float64 on CPU). With
+    ``want_grad=False`` the kernel skips the gradient pass and the gradients returned are zeros."""
+    xs, ys, ts, us, vs = (_np64(a, name) for a, name in ((x, "x"), (y, "y"), (tau, "tau"), (u, "u"), (v, "v")))
+    ps = np.ascontiguousarray(pol.detach().cpu().to(torch.int64).numpy())
+    offs = offsets.detach().cpu().to(torch.int64).numpy()
+    n = xs.shape[0]
+    for name, arr in (("x", xs), ("y", ys), ("tau", ts), ("u", us), ("v", vs)):
+        # a sum is finite when every entry is (and is cheaper than isfinite(...).all()): NaN events would
+        # otherwise be dropped silently by the kernel's bounds checks
+        if not np.isfinite(arr.sum()) and not np.isfinite(arr).all():
+            raise ValueError(f"timestamp loss: {name} holds NaN/inf")
+    if n and (ps.min() < 0 or ps.max() > 1):
+        raise ValueError(f"timestamp loss: pol must be a channel index 0/1, got values in [{ps.min()}, {ps.max()}]")
+    if offs[0] != 0 or offs[-1] != n or (np.diff(offs) < 0).any():
+        raise ValueError(f"timestamp loss: offsets must rise from 0 to N={n}, got {offs.tolist()}")
+    kernel = _kernel(height, width, tau_refs, eps, normalize)
+    num = offs.shape[0] - 1
+    losses = np.zeros(num)
+    # float64 results are handed out as they are (fresh arrays); others are converted (from scratch)
+    fresh = u.dtype == torch.float64
+    if not want_grad:
+        gu = gv = np.zeros(n)
+        for b in range(num):
+            sl = slice(int(offs[b]), int(offs[b + 1]))
+            if sl.stop > sl.start:
+                losses[b] = kernel(xs[sl], ys[sl], ts[sl], ps[sl], us[sl], vs[sl], grad=False)
+        out = [torch.from_numpy(a).to(device=u.device, dtype=u.dtype) for a in (losses, gu)]
+        return out[0], out[1], out[1].clone()
+    gu = np.empty(n) if fresh else _scratch("gu", n)
+    gv = np.empty(n) if fresh else _scratch("gv", n)
+    for b in range(num):
+        i0, i1 = int(offs[b]), int(offs[b + 1])
+        if i1 == i0:
+            continue
+        sl = slice(i0, i1)
+        losses[b], gu[sl], gv[sl] = kernel(xs[sl], ys[sl], ts[sl], ps[sl], us[sl], vs[sl], grad=True)
+    out = [torch.from_numpy(a).to(device=u.device, dtype=u.dtype) for a in (losses, gu, gv)]
+    return out[0], out[1], out[2]
+
+
+@_timestamp_loss_raw.register_fake
+def _(x, y, tau, pol, u, v, offsets, height, width, tau_refs, eps, normalize, want_grad=True):
+    return u.new_empty(offsets.shape[0] - 1), torch.empty_like(u), torch.empty_like(u)
+
+
+@torch.library.custom_op("cmax_learned::scale_segments", mutates_args=())
+def _scale_segments(g: Tensor, offsets: Tensor, gu: Tensor, gv: Tensor) -> tuple[Tensor, Tensor]:
+    """``(g[b] * gu[i], g[b] * gv[i])`` for the events i of each sample b (the backward of the loss op):
+    one numpy multiply per sample, instead of a repeat_interleave and two full-size products."""
+    gs = g.detach().cpu().numpy()
+    offs = offsets.detach().cpu().numpy()
+    a = gu.detach().cpu().numpy()
+    b = gv.detach().cpu().numpy()
+    du = np.empty_like(a)
+    dv = np.empty_like(b)
+    for k in range(offs.shape[0] - 1):
+        sl = slice(int(offs[k]), int(offs[k + 1]))
+        np.multiply(a[sl], gs[k], out=du[sl])
+        np.multiply(b[sl], gs[k], out=dv[sl])
+    return torch.from_numpy(du).to(gu.device), torch.from_numpy(dv).to(gv.device)
+
+
+@_scale_segments.register_fake
+def _(g, offsets, gu, gv):
+    return torch.empty_like(gu), torch.empty_like(gv)
+
+
+def _setup_context(ctx, inputs, output):
+    offsets = inputs[6]
+    _, gu, gv = output
+    ctx.save_for_backward(offsets, gu, gv)
+    ctx.set_materialize_grads(False)  # the gradient outputs get no gradient: no zero-filled buffers
+
+
+def _backward(ctx, g_losses, g_gu, g_gv):
+    offsets, gu, gv = ctx.saved_tensors
+    if g_losses is None:
+        return (None,) * 13
+    du, dv = _scale_segments(g_losses.to(gu.dtype), offsets, gu, gv)
+    return None, None, None, None, du, dv, None, None, None, None, None, None, None
+
+
+torch.library.register_autograd(_OP_NAME, _backward, setup_context=_setup_context)
+
+
+def offsets_from_sizes(sizes: Sequence[int] | Tensor, device=None) -> Tensor:
+    """Batch offsets (B + 1,) int64 from per-sample event counts (B,): ``[0, n0, n0 + n1, ...]``."""
+    s = torch.as_tensor(sizes, dtype=torch.int64, device=device).reshape(-1)
+    if (s < 0).any():
+        raise ValueError(f"sample sizes must be >= 0, got {s.tolist()}")
+    return torch.cat([s.new_zeros(1), torch.cumsum(s, 0)])
+
+
+def concat_samples(samples: Sequence[Sequence[Tensor]]) -> tuple[list[Tensor], Tensor]:
+    """Concatenate per-sample event tensors into one batch.
+
+    Args:
+        samples: B sequences of equal-length (N_b,) tensors, each in the same order, e.g.
+            ``(x, y, tau, pol, u, v)`` per sample.
+
+    Returns:
+        the concatenated (N,) tensors (in that order) and the (B + 1,) int64 offsets.
+    """
+    if len(samples) == 0:
+        raise ValueError("concat_samples needs at least one sample")
+    k = len(samples[0])
+    for b, s in enumerate(samples):
+        if len(s) != k:
+            raise ValueError(f"sample {b} has {len(s)} tensors, sample 0 has {k}")
+        if any(t.dim() != 1 or t.shape[0] != s[0].shape[0] for t in s):
+            raise ValueError(f"sample {b}: tensors must be 1-D of one length, got {[tuple(t.shape) for t in s]}")
+    cols = [torch.cat([s[j] for s in samples]) for j in range(k)]
+    return cols, offsets_from_sizes([s[0].shape[0] for s in samples], device=cols[0].device)
+
+
+def reduce_losses(losses: Tensor, reduction: str) -> Tensor:
+    """``"mean"`` / ``"sum"`` over samples, or ``"none"`` (the (B,) per-sample losses)."""
+    if reduction == "mean":
+        return losses.mean()
+    if reduction == "sum":
+        return losses.sum()
+    if reduction == "none":
+        return losses
+    raise ValueError(f"reduction must be one of {_REDUCTIONS}, got {reduction!r}")
+
+
+def _check_inputs(x, y, tau, pol, u, v, offsets, height, width, tau_refs, eps):
+    for name, t in (("x", x), ("y", y), ("tau", tau), ("pol", pol), ("u", u), ("v", v)):
+        if not isinstance(t, Tensor):
+            raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
+        if t.dim() != 1:
+            raise ValueError(f"{name} must be 1-D (N,), got shape {tuple(t.shape)}")
+    n = x.shape[0]
+    for name, t in (("y", y), ("tau", tau), ("pol", pol), ("u", u), ("v", v)):
+        if t.shape[0] != n:
+            raise ValueError(f"{name} has {t.shape[0]} entries, x has {n}")
+    for name, t in (("x", x), ("y", y), ("tau", tau), ("u", u), ("v", v)):
+        if not t.is_floating_point():
+            raise TypeError(f"{name} must be a floating-point tensor, got {t.dtype}")
+    if pol.is_floating_point() or pol.is_complex():
+        raise TypeError(f"pol must be an integer channel tensor (0/1), got {pol.dtype}")
+    if offsets.dim() != 1 or offsets.shape[0] < 2:
+        raise ValueError(f"offsets must be 1-D (B + 1,) with B >= 1, got shape {tuple(offsets.shape)}")
+    if int(height) < 1 or int(width) < 1:
+        raise ValueError(f"image size must be positive, got {height} x {width}")
+    if len(tau_refs) == 0:
+        raise ValueError("at least one reference time is needed")
+    if not eps >= 0:
+        raise ValueError(f"eps must be >= 0, got {eps}")
+
+
+def _as_offsets(offsets, n: int, device) -> Tensor:
+    if offsets is None:
+        return torch.tensor([0, n], dtype=torch.int64, device=device)
+    return torch.as_tensor(offsets, dtype=torch.int64, device=device).reshape(-1)
+
+
+def batched_timestamp_loss_op(x: Tensor, y: Tensor, tau: Tensor, pol: Tensor, u: Tensor, v: Tensor,
+                              offsets: Tensor | Sequence[int] | None, height: int, width: int,
+                              tau_refs: Sequence[float] = (0.0, 1.0), eps: float = 1e-9,
+                              normalize: bool = True, reduction: str = "mean") -> Tensor:
+    """The timestamp loss of a batch of windows through the numba kernel (differentiable in u, v).
+
+    Args:
+        x, y, tau, pol, u, v: (N,) the samples' events concatenated (see the module docstring); float
+            tensors except ``pol`` (integer 0/1); any device (the kernel runs on CPU: CUDA tensors are
+            copied, so prefer :func:`learned.torch_loss.timestamp_loss_torch` there).
+        offsets: (B + 1,) int64 sample boundaries (:func:`offsets_from_sizes`), or None for one sample.
+        height, width: image size in pixels. tau_refs: reference times in [0, 1] (eq. 8: 0 and 1).
+        eps: denominator offset of T. normalize: divide by the number of cells with weight.
+        reduction: ``"mean"`` (default) or ``"sum"`` of the per-sample losses, or ``"none"`` (B,).
+
+    Returns:
+        a scalar (or (B,)) tensor in ``u``'s dtype.
+    """
+    offs = _as_offsets(offsets, x.shape[0] if isinstance(x, Tensor) else 0,
+                       u.device if isinstance(u, Tensor) else "cpu")
+    _check_inputs(x, y, tau, pol, u, v, offs, height, width, tau_refs, eps)
+    want_grad = torch.is_grad_enabled() and (u.requires_grad or v.requires_grad)
+    losses, _, _ = _timestamp_loss_raw(x, y, tau, pol, u, v, offs, int(height), int(width),
+                                       [float(t) for t in tau_refs], float(eps), bool(normalize), want_grad)
+    return reduce_losses(losses, reduction)
+
+
+def timestamp_loss_op(x: Tensor, y: Tensor, tau: Tensor, pol: Tensor, u: Tensor, v: Tensor, height: int,
+                      width: int, tau_refs: Sequence[float] = (0.0, 1.0), eps: float = 1e-9,
+                      normalize: bool = True) -> Tensor:
+    """The timestamp loss of one window (a scalar tensor) through the numba kernel; see
+    :func:`batched_timestamp_loss_op` for the arguments."""
+    return batched_timestamp_loss_op(x, y, tau, pol, u, v, None, height, width, tau_refs, eps, normalize,
+                                     reduction="sum")
+
+
+class NumbaTimestampLoss(torch.nn.Module):
+    """``nn.Module`` form of :func:`batched_timestamp_loss_op` with the settings fixed.
+
+    ``forward(x, y, tau, pol, u, v, offsets=None)`` returns the reduced loss.
+    """
+
+    def __init__(self, height: int, width: int, tau_refs: Sequence[float] = (0.0, 1.0), eps: float = 1e-9,
+                 normalize: bool = True, reduction: str = "mean") -> None:
+        super().__init__()
+        if reduction not in _REDUCTIONS:
+            raise ValueError(f"reduction must be one of {_REDUCTIONS}, got {reduction!r}")
+        self.height, self.width = int(height), int(width)
+        self.tau_refs = tuple(float(t) for t in tau_refs)
+        self.eps, self.normalize, self.reduction = float(eps), bool(normalize), reduction
+
+    def forward(self, x, y, tau, pol, u, v, offsets=None):
+        return batched_timestamp_loss_op(x, y, tau, pol, u, v, offsets, self.height, self.width, self.tau_refs,
+                                         self.eps, self.normalize, self.reduction)
+
+    def extra_repr(self) -> str:
+        return (f"{self.height}x{self.width}, tau_refs={self.tau_refs}, eps={self.eps}, "
+                f"normalize={self.normalize}, reduction={self.reduction!r}")

@@ -1,0 +1,119 @@
+"""learned.volume (torch) against cmax.volume.event_volume and the naive eqs. 1-3."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from cmax.events import EventsError, from_arrays
+from cmax.volume import event_volume as cmax_volume
+from learned.volume import batched_event_volume, event_volume, event_volume_from_events
+from tests import naive
+
+H, W = 7, 9
+
+
+def _events(seed: int, n: int = 60, integer: bool = False, margin: float = 2.0):
+    """Random events up to ``margin`` px outside the image, so some weight is dropped."""
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(-margin, W - 1 + margin, n)
+    y = rng.uniform(-margin, H - 1 + margin, n)
+    if integer:
+        x, y = np.round(x), np.round(y)
+    t = np.sort(rng.uniform(3.0, 3.04, n))
+    p = rng.choice([-1, 1], n)
+    return from_arrays(x, y, t, p, None)
+
+
+def _tensors(ev):
+    return tuple(torch.tensor(a) for a in (ev.x, ev.y, ev.t, ev.p))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("integer", [False, True])
+@pytest.mark.parametrize("split", [False, True])
+@pytest.mark.parametrize("num_bins", [2, 5, 9])
+def test_equals_cmax(seed, integer, split, num_bins):
+    ev = _events(seed, integer=integer)
+    want = cmax_volume(ev, num_bins, (H, W), split_polarity=split)
+    got = event_volume_from_events(ev, num_bins, (H, W), split_polarity=split)
+    assert got.dtype == torch.float32 and tuple(got.shape) == want.shape
+    np.testing.assert_allclose(got.numpy(), want, rtol=1e-6, atol=1e-6)
+    ref = naive.event_volume(ev.x, ev.y, ev.t, ev.p, num_bins, H, W, split_polarity=split)
+    np.testing.assert_allclose(got.numpy(), ref, rtol=1e-6, atol=1e-6)
+    # not vacuous: weight really falls outside the image, and the volume is not empty
+    assert np.abs(ref).sum() > 1.0
+    assert ((ev.x < 0) | (ev.x > W - 1) | (ev.y < 0) | (ev.y > H - 1)).any()
+
+
+def test_window_bounds_drop_weight_outside_the_bins():
+    ev = _events(4)
+    t0, t1 = float(ev.t[10]), float(ev.t[-10])  # events before t0 / after t1 keep only in-bin weight
+    want = cmax_volume(ev, 4, (H, W), t0_s=t0, t1_s=t1, split_polarity=False)
+    got = event_volume(*_tensors(ev), 4, H, W, t0_s=t0, t1_s=t1)
+    np.testing.assert_allclose(got.numpy(), want, rtol=1e-6, atol=1e-6)
+    ref = naive.event_volume(ev.x, ev.y, ev.t, ev.p, 4, H, W, t0=t0, t1=t1)
+    np.testing.assert_allclose(got.numpy(), ref, rtol=1e-6, atol=1e-6)
+
+
+def test_hand_computed_last_event_and_bilinear_weights():
+    # three events at t = 0, 0.5, 1 s, B = 3: t* = 0, 1, 2; the last lands whole in bin 2
+    x = torch.tensor([1.0, 2.25, 3.0])
+    y = torch.tensor([1.0, 1.0, 2.5])
+    t = torch.tensor([0.0, 0.5, 1.0], dtype=torch.float64)
+    p = torch.tensor([1, -1, 1], dtype=torch.int8)
+    vol = event_volume(x, y, t, p, 3, 4, 5)
+    want = np.zeros((3, 4, 5), np.float32)
+    want[0, 1, 1] = 1.0
+    want[1, 1, 2] = -0.75
+    want[1, 1, 3] = -0.25
+    want[2, 2, 3] = 0.5
+    want[2, 3, 3] = 0.5
+    np.testing.assert_array_equal(vol.numpy(), want)
+    split = event_volume(x, y, t, p, 3, 4, 5, split_polarity=True)
+    assert split.shape == (6, 4, 5)
+    np.testing.assert_array_equal(split[:3].numpy(), np.where(want > 0, want, 0))
+    np.testing.assert_array_equal(split[3:].numpy(), np.where(want < 0, -want, 0))
+
+
+def test_batched_equals_per_sample_and_bounds_per_sample():
+    evs = [_events(s, n=n) for s, n in ((5, 30), (6, 1), (7, 45))]
+    x, y, t, p = (torch.cat(parts) for parts in zip(*(_tensors(e) for e in evs), strict=True))
+    offs = [0, 30, 31, 76]
+    got = batched_event_volume(x, y, t, p, offs, 5, H, W, split_polarity=True)
+    assert tuple(got.shape) == (3, 10, H, W)
+    for b, ev in enumerate(evs):
+        np.testing.assert_allclose(got[b].numpy(), cmax_volume(ev, 5, (H, W), split_polarity=True),
+                                   rtol=1e-6, atol=1e-6)
+    t0 = [float(e.t[0]) - 0.01 for e in evs]
+    t1 = [float(e.t[-1]) + 0.01 for e in evs]
+    got = batched_event_volume(x, y, t, p, offs, 5, H, W, t0_s=t0, t1_s=t1)
+    for b, ev in enumerate(evs):
+        np.testing.assert_allclose(got[b].numpy(), cmax_volume(ev, 5, (H, W), t0_s=t0[b], t1_s=t1[b]),
+                                   rtol=1e-6, atol=1e-6)
+
+
+def test_single_empty_and_float32_accumulation():
+    one = from_arrays([2.5], [3.0], [1.0], [1], None)
+    np.testing.assert_array_equal(event_volume_from_events(one, 4, (H, W)).numpy(), cmax_volume(one, 4, (H, W)))
+    empty = event_volume(*(torch.zeros(0) for _ in range(3)), torch.zeros(0, dtype=torch.int8), 4, H, W)
+    assert tuple(empty.shape) == (4, H, W) and not empty.any()
+    ev = _events(8)
+    v32 = event_volume(*_tensors(ev), 5, H, W, accumulate_dtype=torch.float32)
+    np.testing.assert_allclose(v32.numpy(), cmax_volume(ev, 5, (H, W)), rtol=1e-5, atol=1e-5)
+
+
+def test_bad_input():
+    ev = _events(9, n=5)
+    x, y, t, p = _tensors(ev)
+    with pytest.raises(EventsError, match="zero_duration"):
+        event_volume(x, y, torch.full_like(t, 2.0), p, 4, H, W)
+    with pytest.raises(EventsError, match="num_bins"):
+        event_volume(x, y, t, p, 1, H, W)
+    with pytest.raises(ValueError, match="entries"):
+        event_volume(x, y[:3], t, p, 4, H, W)
+    with pytest.raises(ValueError, match="offsets"):
+        batched_event_volume(x, y, t, p, [0, 2, 4], 4, H, W)
+    with pytest.raises(EventsError, match="sensor_size"):
+        event_volume_from_events(ev, 4)
