@@ -10,6 +10,12 @@ entry. Errors from bad input print one line ``cmax: error: ...`` and exit with s
   ``--window-events`` events. Its sensor size comes from ``--sensor-size``, the file, or else the
   largest coordinates (reported).
 
+``--method rotation|egomotion|stereo-egomotion --calib DIR_or_YAML`` solves egomotion instead
+(:mod:`cmax.egomotion`, :mod:`cmax.stereo`): the result file gains ``angular_velocity_rad_per_s``,
+``linear_velocity`` and ``relative_inverse_depth`` (monocular, |v| = 1) or metric ``inverse_depth``
+(stereo, from the right camera of the same MVSEC file), which ``cmax evaluate`` scores;
+``--flicker-filter [--flicker-hz HZ]`` drops flickering pixels' events first (:mod:`cmax.flicker`).
+
 ``cmax evaluate --data D --gt G --pred RESULT.h5 --dt 1|4 [--protocol evflownet|standard] --out DIR``
 scores a result file against MVSEC ground truth (:func:`eval.evaluate.evaluate_flow`): writes
 ``DIR/metrics.json`` and ``DIR/figures/``; ``--resume`` continues an interrupted run.
@@ -81,6 +87,75 @@ def _add_solve(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--figure", default=None, metavar="FIG.png",
                    help="write a before/after figure of warped events for a few windows")
+    p.add_argument("--method", choices=SOLVE_METHODS, default="patch",
+                   help="patch: per-patch flow (default); rotation: angular velocity; egomotion: angular and "
+                        "linear velocity (direction, |v| = 1) with per-patch relative inverse depth; "
+                        "stereo-egomotion: the same made metric with the right camera (MVSEC input)")
+    p.add_argument("--calib", default=None, metavar="DIR_or_YAML",
+                   help="rectified calibration (Kalibr camchain .yaml, or a folder holding one camchain*.yaml); "
+                        "required by the egomotion methods")
+    p.add_argument("--flicker-filter", action="store_true",
+                   help="drop events of pixels firing periodically (flickering lights) before solving")
+    p.add_argument("--flicker-hz", type=float, default=None, metavar="HZ",
+                   help="the flicker frequency for --flicker-filter (default: detected per window)")
+
+
+#: ``cmax solve --method`` choices.
+SOLVE_METHODS = ("patch", "rotation", "egomotion", "stereo-egomotion")
+
+
+def _camchain_path(calib: str) -> Path:
+    path = Path(calib)
+    if path.is_dir():
+        found = sorted(path.glob("camchain*.yaml")) or sorted(path.glob("*.yaml"))
+        if len(found) != 1:
+            raise CliError(f"--calib {calib}: expected one camchain*.yaml in the folder, found "
+                           f"{len(found)}")
+        return found[0]
+    if not path.is_file():
+        raise CliError(f"--calib {calib}: no such file or folder")
+    return path
+
+
+def _egomotion_solver(args, source):
+    """(solver, attrs) of an egomotion ``--method``; checks the calibration against the events."""
+    from cmax.camera import CameraError, PinholeCamera
+    from cmax.egomotion import EgomotionConfig, EgomotionSolver, RotationSolver
+    from cmax.flicker import FlickerFiltered
+    from cmax.stereo import StereoEgomotionSolver
+    from eval.calibration import CalibrationError, read_camchain
+
+    if args.calib is None:
+        raise CliError(f"--method {args.method} needs --calib (the rectified camera calibration)")
+    path = _camchain_path(args.calib)
+    try:
+        stereo = read_camchain(path)
+        camera_name = getattr(args, "camera", None) or "left"
+        cam = PinholeCamera.from_calibration(stereo.right if camera_name == "right" else stereo.left)
+        cam.check_sensor_size(source.sensor_size)
+        config = EgomotionConfig()
+        attrs = {"solver": config.to_attrs(), "calibration_file": str(path.resolve())}
+        if args.method == "rotation":
+            solver = RotationSolver(cam, config)
+        elif args.method == "egomotion":
+            solver = EgomotionSolver(cam, config)
+            attrs["linear_velocity_unit"] = "unit vector (direction only; monocular scale |v| = 1)"
+            attrs["relative_inverse_depth_unit"] = "1 / (distance per second) at |v| = 1"
+        else:
+            if not isinstance(source, MvsecData) or camera_name != "left":
+                raise CliError("--method stereo-egomotion needs an MVSEC file and the left camera (the right "
+                               "camera's events come from the same file)")
+            right_cam = PinholeCamera.from_calibration(stereo.right)
+            right = MvsecData(source.path, "right", tuple(source.sensor_size))
+            solver = StereoEgomotionSolver(cam, right_cam, right, config)
+            attrs["linear_velocity_unit"] = "m/s"
+            attrs["inverse_depth_unit"] = "1/m"
+            attrs["baseline_m"] = right_cam.baseline_m
+    except (CameraError, CalibrationError) as exc:
+        raise CliError(f"--calib {path}: {exc}") from exc
+    if args.flicker_filter:
+        solver = FlickerFiltered(solver, args.flicker_hz)
+    return solver, attrs
 
 
 def _check_solve_args(args) -> None:
@@ -104,6 +179,12 @@ def _check_solve_args(args) -> None:
         raise CliError(f"--figure must name a .png file, got {args.figure!r}")
     if Path(args.out).resolve() == Path(args.events).resolve():
         raise CliError("--out must not be the input file")
+    if args.method == "patch" and args.calib is not None:
+        raise CliError("--calib applies to the egomotion methods (--method rotation|egomotion|stereo-egomotion)")
+    if args.flicker_hz is not None and not (math.isfinite(args.flicker_hz) and args.flicker_hz > 0):
+        raise CliError(f"--flicker-hz must be a positive frequency, got {args.flicker_hz}")
+    if args.flicker_hz is not None and not args.flicker_filter:
+        raise CliError("--flicker-hz needs --flicker-filter")
 
 
 def _open_input(args):
@@ -156,14 +237,26 @@ def _run_solve(args) -> int:
     source, windows, input_attrs, note = _open_input(args)
     if note:
         print(f"cmax: note: {note}", file=sys.stderr)
-    config = PatchFlowConfig(patch_size=int(args.patch_size))
-    solver = partial(solve_patch_flow, config=config)
-    attrs = {"method": "patch_flow", "solver": config.to_attrs(),
-             "source_file": str(Path(args.events).resolve()), "min_events": config.min_events,
+    if args.method == "patch":
+        config = PatchFlowConfig(patch_size=int(args.patch_size))
+        solver = partial(solve_patch_flow, config=config)
+        if args.flicker_filter:
+            from cmax.flicker import FlickerFiltered
+
+            solver = FlickerFiltered(solver, args.flicker_hz)
+        method_attrs = {"method": "patch_flow", "solver": config.to_attrs()}
+        min_events = config.min_events
+    else:
+        solver, method_attrs = _egomotion_solver(args, source)
+        method_attrs["method"] = args.method.replace("-", "_")
+        min_events = method_attrs["solver"]["min_events"]
+    if args.flicker_filter:
+        method_attrs["flicker_filter"] = "detected" if args.flicker_hz is None else float(args.flicker_hz)
+    attrs = {**method_attrs, "source_file": str(Path(args.events).resolve()), "min_events": min_events,
              "min_window_events": int(args.min_window_events), **input_attrs}
     report = run_windows(solver, source, windows, args.out, jobs=args.jobs, resume=args.resume,
                          overwrite=args.overwrite, progress=not args.no_progress,
-                         min_events=config.min_events, attrs=attrs,
+                         min_events=min_events, attrs=attrs,
                          min_window_events=int(args.min_window_events))
     result = read_result(report.path, load_flow=args.figure is not None)
     s = summarize(result)

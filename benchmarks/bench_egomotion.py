@@ -1,0 +1,83 @@
+"""Speed of the egomotion solvers on 30,000-event windows (346 x 260), one thread, beside the patch-flow solve.
+
+Usage: ``python benchmarks/bench_egomotion.py [--quick]``. Targets (issue 4): rotation <= 10 ms,
+6-DoF (``EgomotionSolver``) <= 50 ms per 30k-event window, one thread; printed beside
+``PatchFlowSolver.solve`` of the same windows (ratios measured in the same run).
+
+Windows (deterministic): ``cmax.synthetic.make_window`` rotation (seed 0), capped at 30,000 events,
+and 30,000-event windows of a simulated ``indoor_flying`` sequence (``eval.simulator``, 0.4 s,
+seed 0; left camera, MVSEC geometry). Per window and solver: the median process CPU time of
+``repeats`` solves with the solver reused (one warm-up solve first compiles the kernels).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import _timing  # noqa: I001  (first: pins the BLAS pools before numpy loads)
+
+from cmax.camera import PinholeCamera
+from cmax.egomotion import EgomotionSolver, RotationSolver
+from cmax.events import from_mvsec
+from cmax.patch_flow import PatchFlowSolver
+from cmax.synthetic import make_window
+
+__all__ = ["main", "windows"]
+
+H, W = _timing.SENSOR
+N = 30_000
+
+
+def windows(quick: bool):
+    """(name, events, t0_s, t1_s) of the benchmark windows, and the camera."""
+    from eval.simulator.simulate import SimConfig, run_simulation
+
+    cam = SimConfig().camera
+    camera = PinholeCamera(cam.f, cam.f, cam.cx, cam.cy, (cam.height, cam.width))
+    win = make_window("rotation", (H, W), max_events=N, seed=0)
+    out = [("synthetic rotation", win.events, win.t0_s, win.t1_s)]
+    sim = run_simulation("indoor_flying", 0.4, 0, SimConfig(progress=False))
+    ev = from_mvsec(sim.events["left"], (H, W))
+    for k in range(1 if quick else 3):
+        e = ev.slice_index(len(ev) // 4 + k * N, len(ev) // 4 + (k + 1) * N)
+        out.append((f"sim indoor_flying 30k #{k}", e, float(e.t[0]), float(e.t[-1]) + 1e-6))
+    return out, camera
+
+
+def _cpu(fn, repeats: int) -> float:
+    fn()  # warm-up (compilation)
+    times = []
+    for _ in range(repeats):
+        t = time.process_time()
+        fn()
+        times.append(time.process_time() - t)
+    return statistics.median(times)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true", help="one simulated window, one repeat")
+    args = p.parse_args(argv)
+    _timing.one_thread()
+    wins, camera = windows(args.quick)
+    repeats = 1 if args.quick else 3
+    solvers = {"rotation": RotationSolver(camera), "6-DoF": EgomotionSolver(camera),
+               "patch flow": PatchFlowSolver((H, W))}
+    print(_timing.machine_line())
+    print()
+    print("| window | events | rotation ms | 6-DoF ms | patch flow ms | rotation / patch | 6-DoF / patch |")
+    print("|---|---|---|---|---|---|---|")
+    for name, ev, t0, t1 in wins:
+        ms = {k: 1e3 * _cpu(lambda s=s, ev=ev, t0=t0, t1=t1: s.solve(ev, t0, t1), repeats)
+              for k, s in solvers.items()}
+        print(f"| {name} | {len(ev)} | {ms['rotation']:.1f} | {ms['6-DoF']:.1f} | {ms['patch flow']:.1f} | "
+              f"{ms['rotation'] / ms['patch flow']:.2f} | {ms['6-DoF'] / ms['patch flow']:.2f} |")
+    print()
+    print("Targets: rotation <= 10 ms, 6-DoF <= 50 ms (one thread, 30k events).")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,501 @@
+"""Egomotion solvers for one window: rotation (3-DoF) and rigid motion with per-patch inverse depth.
+
+Both minimise the timestamp loss (Zhu et al. 2019, eqs. 5-8; :mod:`cmax.loss_kernels`) of the events
+warped by the motion field of :mod:`cmax.motion_models`, with L-BFGS-B on the exact gradient (chain
+rule through the field onto the kernel's ``dL/du, dL/dv``). They reuse the patch-flow solver's
+measures against the loss's traps (:mod:`cmax.patch_flow`): a seeded sub-pixel dither of the event
+coordinates and ``T = St / (S1 + eps)`` against the discontinuity at zero flow on integer
+coordinates, a canvas padded by ``canvas_margin_px`` (with the flow bounded by it) against pushing
+events out of the image, a fixed normalisation per level (the touched cells at zero flow), BLAS held
+to one thread.
+
+Units: inside a window the parameters are per window (``w`` radians per window, flow pixels per
+window); results are per second.
+
+Rotation (:class:`RotationSolver`):
+
+1. a discrete search over a grid of angular velocities (pitch/yaw within +-``search_range_px`` pixels
+   per window at the image centre, roll within the same at the image corners), scored on a
+   downscaled canvas (:func:`cmax.patch_scores.patch_scores`, one patch);
+2. L-BFGS from the best candidate on coarse-to-fine levels (``level_scales``).
+3. A solution lowering the loss by less than ``min_improvement`` (relative to zero motion) is
+   reported as ``no_motion`` with zero velocity (the camera barely moves; flagged, not diverged).
+
+Rigid motion (:class:`EgomotionSolver`): the rotation first; then a plane sweep (each of
+``num_directions`` translation directions with each of a set of inverse depths, scored per depth patch)
+picks the starting direction and the per-patch inverse depths; L-BFGS then refines ``w``, ``v`` and the
+inverse depths ``rho >= 0`` (bilinear between patch centres, Charbonnier smoothness between
+neighbouring patches) jointly, coarse to fine.
+
+**Monocular scale convention:** ``|v| = 1`` (a unit vector: only the direction is observable); the
+inverse depth is then in units of 1 / (distance travelled per second), i.e. ``rho_true |v_true|``,
+stored as ``relative_inverse_depth``. ARPE scores the direction only. With a stereo pair
+(:mod:`cmax.stereo`) the scale becomes metric.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+from scipy.optimize import minimize
+
+from .camera import PinholeCamera
+from .events import Events
+from .motion_models import RigidField, RotationField, rigid_flow_dense
+from .patch_flow import PatchFlowConfig, PatchFlowSolver, _blas_controller
+from .patch_model import PatchGrid
+from .patch_scores import patch_scores
+from .smoothness import charbonnier_smoothness
+
+__all__ = ["EgomotionConfig", "EgomotionResult", "EgomotionSolver", "RotationSolver", "solve_egomotion",
+           "solve_rotation", "sphere_directions"]
+
+
+@dataclass(frozen=True)
+class EgomotionConfig:
+    """Settings of the rotation and rigid-motion solvers (recorded as result-file attributes).
+
+    eps, canvas_margin_px, dither, dither_seed, tau_refs: as :class:`cmax.patch_flow.PatchFlowConfig`.
+    level_scales / level_max_events / max_iter: the rotation solve's levels (image scale, events used
+        (stride subsample, 0 = all), L-BFGS iterations). ftol: L-BFGS relative tolerance.
+    search_range_px, search_steps, roll_steps, search_max_events, search_scale: the rotation search grid
+        (``search_steps`` per pitch/yaw axis, ``roll_steps`` for roll; < 2 disables the search).
+    min_events: fewer events -> ``too_few_events``. min_improvement: relative loss decrease below which
+        a window is ``no_motion``. score_max_events: events (stride subsample, 0 = all) of the
+        full-resolution ``loss_before`` / ``loss_after``.
+    depth_patch_sizes: inverse-depth grids of the rigid solve, coarse to fine (pixels; bilinear model).
+    rigid_scales / rigid_max_events / rigid_max_iter: the rigid solve's levels (one per depth grid);
+        rigid_ftol: their L-BFGS tolerance (the depths converge slowly; measured on synthetic scenes).
+    num_directions: translation directions of the plane sweep; sweep_flows_px: translational flows (px
+        per window at the image centre) whose inverse depths the sweep tries; sweep_min_events: patches
+        with fewer events keep the median depth; sweep_scale, sweep_max_events: its canvas scale and
+        events.
+    depth_smooth_weight, depth_smooth_eps: Charbonnier smoothness of ``fx rho`` between patches.
+    rigid_starts: the best sweep candidates each solved on the first depth level; the lowest objective
+        goes on to the finer levels. The sweep tries each direction with the rotation solve's ``w`` and
+        with ``w - rho (-d_y, d_x, 0)`` (the rotation that the translation ``d`` at inverse depth ``rho``
+        mimics at the image centre taken off).
+    """
+
+    eps: float = 0.05
+    canvas_margin_px: int = 48
+    dither: float = 0.7
+    dither_seed: int = 0
+    tau_refs: tuple[float, ...] = (0.0, 1.0)
+    level_scales: tuple[float, ...] = (0.25, 0.5, 1.0)
+    level_max_events: tuple[int, ...] = (3000, 6000, 12000)
+    max_iter: tuple[int, ...] = (30, 20, 10)
+    ftol: float = 1e-5
+    search_range_px: float = 24.0
+    search_steps: int = 7
+    roll_steps: int = 3
+    search_max_events: int = 2000
+    search_scale: float = 0.25
+    min_events: int = 100
+    min_improvement: float = 0.02
+    score_max_events: int = 12000
+    depth_patch_sizes: tuple[int, ...] = (64, 32)
+    rigid_scales: tuple[float, ...] = (0.5, 1.0)
+    rigid_max_events: tuple[int, ...] = (10000, 0)
+    rigid_max_iter: tuple[int, ...] = (100, 60)
+    rigid_ftol: float = 1e-9
+    num_directions: int = 26
+    rigid_starts: int = 3
+    sweep_flows_px: tuple[float, ...] = (0.0, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0)
+    sweep_min_events: int = 30
+    sweep_scale: float = 0.5
+    sweep_max_events: int = 10000
+    depth_smooth_weight: float = 0.003
+    depth_smooth_eps: float = 0.05
+
+    def __post_init__(self) -> None:
+        n = len(self.level_scales)
+        if n < 1 or len(self.level_max_events) != n or len(self.max_iter) != n:
+            raise ValueError("level_scales, level_max_events and max_iter need one entry per level")
+        m = len(self.depth_patch_sizes)
+        if m < 1 or len(self.rigid_scales) != m or len(self.rigid_max_events) != m or len(self.rigid_max_iter) != m:
+            raise ValueError("depth_patch_sizes, rigid_scales, rigid_max_events, rigid_max_iter need one entry "
+                             "per depth level")
+        if any(not (0 < s <= 1) for s in self.level_scales + self.rigid_scales + (self.search_scale,)):
+            raise ValueError("scales must be in (0, 1]")
+        if self.canvas_margin_px <= 0 or self.search_range_px > self.canvas_margin_px:
+            raise ValueError("canvas_margin_px must be > 0 and >= search_range_px")
+        if not (self.eps >= 0 and self.dither >= 0 and self.depth_smooth_eps > 0 and self.depth_smooth_weight >= 0):
+            raise ValueError("eps, dither, depth_smooth_weight must be >= 0 and depth_smooth_eps > 0")
+        if self.num_directions < 1 or min(self.depth_patch_sizes) < 1:
+            raise ValueError("num_directions and depth_patch_sizes must be >= 1")
+
+    def to_attrs(self) -> dict:
+        """Flat dict of plain values, for HDF5 attributes."""
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
+
+
+@dataclass(frozen=True)
+class EgomotionResult:
+    """One window's egomotion.
+
+    flow_px_per_s: (2, H, W) float32 dense flow of the motion (px/s).
+    angular_velocity_rad_per_s: (3,) camera angular velocity in its own frame.
+    linear_velocity: (3,) camera linear velocity in its own frame: a unit vector (monocular, the
+        direction only), m/s with stereo; NaN for the rotation solver.
+    inverse_depth: (H, W) float32 or None: relative (monocular, 1 / (distance per s)) or 1/m (stereo,
+        stored as ``inverse_depth``); see :meth:`extra_arrays`.
+    loss_before / loss_after: timestamp loss at zero motion and at the solution (full resolution,
+        divided by the touched cells at zero motion).
+    status: "ok", "no_motion" (velocities zero), "too_few_events", "zero_duration", or a stereo flag.
+    """
+
+    t0_s: float
+    t1_s: float
+    flow_px_per_s: np.ndarray
+    angular_velocity_rad_per_s: np.ndarray
+    linear_velocity: np.ndarray
+    inverse_depth: np.ndarray | None
+    loss_before: float
+    loss_after: float
+    iterations: int
+    evaluations: int
+    seconds: float
+    status: str
+    num_events: int
+    metric: bool = False
+    extras: dict = field(default_factory=dict)
+
+    def extra_arrays(self) -> dict:
+        """Per-window arrays for the result file: ``angular_velocity_rad_per_s`` (3,), and for the rigid
+        solvers ``linear_velocity`` (3,) and ``inverse_depth`` (H, W) (stereo, 1/m) or
+        ``relative_inverse_depth`` (monocular)."""
+        out = {"angular_velocity_rad_per_s": np.asarray(self.angular_velocity_rad_per_s, np.float64),
+               "evaluations": np.int64(self.evaluations)}
+        if self.inverse_depth is not None:
+            out["linear_velocity"] = np.asarray(self.linear_velocity, np.float64)
+            out["inverse_depth" if self.metric else "relative_inverse_depth"] = np.asarray(
+                self.inverse_depth, np.float32)
+        return {**out, **self.extras}
+
+
+def sphere_directions(n: int) -> np.ndarray:
+    """(n, 3) unit vectors spread over the sphere (Fibonacci lattice; deterministic); 26 gives the
+    cube's face, edge and corner directions instead."""
+    if n == 26:
+        d = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)
+                      if (a, b, c) != (0, 0, 0)], dtype=np.float64)
+        return d / np.linalg.norm(d, axis=1, keepdims=True)
+    i = np.arange(n) + 0.5
+    z = 1.0 - 2.0 * i / n
+    r = np.sqrt(np.maximum(0.0, 1.0 - z * z))
+    phi = np.pi * (1.0 + 5.0 ** 0.5) * i
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+
+
+@dataclass
+class _Window:
+    """A window's events prepared once: dithered full-resolution coordinates, tau, channels."""
+
+    x: np.ndarray
+    y: np.ndarray
+    tau: np.ndarray
+    pol: np.ndarray
+    duration: float
+
+
+class RotationSolver:
+    """Reusable rotation solver for one camera (keeps the loss workspaces between windows)."""
+
+    method = "rotation"
+
+    def __init__(self, camera: PinholeCamera, config: EgomotionConfig = EgomotionConfig()) -> None:
+        if not isinstance(camera, PinholeCamera):
+            raise TypeError(f"camera must be a cmax.camera.PinholeCamera, got {type(camera).__name__}")
+        self.camera = camera
+        self.shape = camera.sensor_size
+        self.config = config
+        c = config
+        self._levels = PatchFlowSolver(self.shape, PatchFlowConfig(
+            eps=c.eps, canvas_margin_px=c.canvas_margin_px, tau_refs=c.tau_refs, search_range_px=0.0))
+
+    # -- shared helpers ------------------------------------------------------------------------------
+    def _level(self, win: _Window, grid: PatchGrid, scale: float, max_events: int):
+        """A patch-flow ``_Level`` (canvas coordinates, fixed normalisation) plus the full-resolution
+        coordinates of its events."""
+        n = win.x.shape[0]
+        stride = max(1, int(np.ceil(n / max_events))) if max_events else 1
+        level = self._levels._make_level(grid, scale, win.x, win.y, win.tau, win.pol, max_events or None)
+        return level, win.x[::stride], win.y[::stride]
+
+    def _prepare(self, events: Events, t0_s: float, t1_s: float) -> _Window | str:
+        n = len(events)
+        duration = float(t1_s) - float(t0_s)
+        if not duration > 0 or (n > 1 and events.t[-1] <= events.t[0]):
+            return "zero_duration"
+        if n < max(1, self.config.min_events):
+            return "too_few_events"
+        self.camera.check_sensor_size(events.sensor_size)
+        x = events.x.astype(np.float64)
+        y = events.y.astype(np.float64)
+        c = self.config
+        if c.dither > 0:
+            rng = np.random.default_rng(c.dither_seed)
+            x = x + (rng.random(n) - 0.5) * c.dither
+            y = y + (rng.random(n) - 0.5) * c.dither
+        return _Window(x, y, (events.t - float(t0_s)) / duration, (events.p <= 0).astype(np.int64), duration)
+
+    def _omega_bounds(self) -> list[tuple[float, float]]:
+        """Per-axis bounds on w (rad per window) that keep the rotational flow within the canvas margin."""
+        h, w = self.shape
+        corners_x = np.array([0.0, w - 1.0, 0.0, w - 1.0])
+        corners_y = np.array([0.0, 0.0, h - 1.0, h - 1.0])
+        field = RotationField(self.camera, corners_x, corners_y)
+        peak = np.maximum(np.abs(field.bu).max(axis=0), np.abs(field.bv).max(axis=0))
+        m = float(self.config.canvas_margin_px)
+        return [(-m / p, m / p) for p in peak]
+
+    def _flagged(self, status: str, n: int, start: float, t0_s: float, t1_s: float) -> EgomotionResult:
+        h, w = self.shape
+        nan3 = np.full(3, np.nan)
+        return EgomotionResult(float(t0_s), float(t1_s), np.zeros((2, h, w), np.float32), nan3, nan3.copy(),
+                               None, float("nan"), float("nan"), 0, 0, time.perf_counter() - start, status, n)
+
+    def _search(self, win: _Window, counter) -> np.ndarray:
+        """Best angular velocity (rad per window) of the search grid (zero included)."""
+        c = self.config
+        cam = self.camera
+        h, w = self.shape
+        r = c.search_range_px
+        a = np.linspace(-r, r, c.search_steps)
+        corner = float(np.hypot(max(cam.cx, w - 1 - cam.cx) / cam.fx, max(cam.cy, h - 1 - cam.cy) / cam.fy))
+        roll = np.linspace(-r, r, max(c.roll_steps, 1)) / (0.5 * (cam.fx + cam.fy) * corner)
+        cands = np.array([(py / cam.fy, -px / cam.fx, rz) for py in a for px in a for rz in roll])
+        grid = PatchGrid(self.shape, float(max(h, w)), "constant")
+        level, xs, ys = self._level(win, grid, c.search_scale, c.search_max_events)
+        field = RotationField(cam, xs, ys)
+        u = cands @ field.bu.T * level.scale
+        v = cands @ field.bv.T * level.scale
+        scores = patch_scores(level.x, level.y, level.tau, level.pol, u, v, np.zeros(xs.shape[0], np.int64), 1,
+                              (level.loss.height, level.loss.width), c.eps)[:, 0]
+        counter[0] += cands.shape[0]
+        return cands[int(np.argmin(scores))]
+
+    def _rotation_levels(self, win: _Window, omega: np.ndarray, counter) -> tuple[np.ndarray, int]:
+        c = self.config
+        grid = PatchGrid(self.shape, float(max(self.shape)), "constant")
+        bounds = self._omega_bounds()
+        its = 0
+        for scale, cap, iters in zip(c.level_scales, c.level_max_events, c.max_iter, strict=True):
+            level, xs, ys = self._level(win, grid, scale, cap)
+            field = RotationField(self.camera, xs, ys)
+
+            def fun(theta, level=level, field=field):
+                counter[0] += 1
+                value, gu, gv = level.time_loss(*field.flow(theta))
+                return value, field.vjp(gu, gv)
+
+            res = minimize(fun, np.clip(omega, [b[0] for b in bounds], [b[1] for b in bounds]), jac=True,
+                           method="L-BFGS-B", bounds=bounds,
+                           options={"maxiter": iters, "ftol": c.ftol, "gtol": 1e-12, "maxcor": 10})
+            omega, its = res.x, its + int(res.nit)
+        return omega, its
+
+    def _full_loss(self, win: _Window):
+        """(loss function of per-event flows at full resolution, its events' coordinates): on at most
+        ``score_max_events`` events (stride subsample), the score of ``loss_before`` / ``loss_after``."""
+        grid = PatchGrid(self.shape, float(max(self.shape)), "constant")
+        level, xs, ys = self._level(win, grid, 1.0, self.config.score_max_events)
+        return (lambda u, v: float(level.time_loss(u, v, grad=False))), xs, ys
+
+    # -- public --------------------------------------------------------------------------------------
+    def solve(self, events: Events, t0_s: float, t1_s: float) -> EgomotionResult:
+        """Angular velocity of the window ``[t0_s, t1_s)`` of ``events`` (already sliced to it)."""
+        with _blas_controller().limit(limits=1, user_api="blas"):
+            return self._solve(events, t0_s, t1_s)
+
+    def _solve(self, events: Events, t0_s: float, t1_s: float) -> EgomotionResult:
+        start = time.perf_counter()
+        win = self._prepare(events, t0_s, t1_s)
+        if isinstance(win, str):
+            return self._flagged(win, len(events), start, t0_s, t1_s)
+        counter = [0]
+        omega, its = self._solve_rotation(win, counter)
+        full, xs, ys = self._full_loss(win)
+        zero = np.zeros(xs.shape[0])
+        before = full(zero, zero)
+        after = full(*RotationField(self.camera, xs, ys).flow(omega))
+        status = "ok"
+        if not after < before * (1.0 - self.config.min_improvement):
+            omega, after, status = np.zeros(3), before, "no_motion"
+        w_s = omega / win.duration
+        flow = rigid_flow_dense(self.camera, w_s).astype(np.float32)
+        return EgomotionResult(float(t0_s), float(t1_s), flow, w_s, np.full(3, np.nan), None, before, after, its,
+                               counter[0], time.perf_counter() - start, status, len(events))
+
+    def _solve_rotation(self, win: _Window, counter) -> tuple[np.ndarray, int]:
+        start = self._search(win, counter) if self.config.search_steps >= 2 else np.zeros(3)
+        return self._rotation_levels(win, start, counter)
+
+    def __call__(self, events: Events, t0_s: float, t1_s: float, sensor_size=None) -> EgomotionResult:
+        """The driver's solver interface (``cmax.driver.run_windows``)."""
+        if sensor_size is not None:
+            self.camera.check_sensor_size(sensor_size)
+        return self.solve(events, t0_s, t1_s)
+
+
+class EgomotionSolver(RotationSolver):
+    """Rigid motion (w, v, per-patch inverse depth) of one window, initialised by the rotation solve."""
+
+    method = "egomotion"
+
+    def _rho_max(self) -> float:
+        """Inverse depth (per window, |v| = 1) whose translational flow reaches the canvas margin at the
+        image corners."""
+        h, w = self.shape
+        cam = self.camera
+        corner = 1.0 + float(np.hypot(max(cam.cx, w - 1 - cam.cx) / cam.fx, max(cam.cy, h - 1 - cam.cy) / cam.fy))
+        return float(self.config.canvas_margin_px) / (max(cam.fx, cam.fy) * corner)
+
+    def _sweep(self, win: _Window, omega: np.ndarray, grid: PatchGrid, counter):
+        """Plane sweep: the ``rigid_starts`` best (w (3,), direction (3,), per-patch inverse depth
+        (gh, gw)), per window units."""
+        c = self.config
+        cam = self.camera
+        level, xs, ys = self._level(win, grid, c.sweep_scale, c.sweep_max_events)
+        field = RigidField(cam, xs, ys, grid)
+        base = sphere_directions(c.num_directions)
+        # each direction twice: with the solved rotation as it is, and with the rotation that the
+        # translation itself explains at the image centre taken off (see below)
+        dirs = np.concatenate([base, base])
+        alpha = np.repeat([0.0, 1.0], base.shape[0])
+        rhos = np.array(c.sweep_flows_px) / max(cam.fx, cam.fy)
+        ru, rv = field.bu @ omega, field.bv @ omega
+        # a translation d at inverse depth rho moves the image centre as the rotation rho (-d_y, d_x, 0):
+        # each candidate takes that rotation off the solved one, so the field keeps the centre's flow
+        comp = alpha[:, None] * np.stack([-dirs[:, 1], dirs[:, 0], np.zeros(dirs.shape[0])], axis=1)  # (D, 3)
+        tu = dirs @ field.au.T - comp @ field.bu.T  # (D, N)
+        tv = dirs @ field.av.T - comp @ field.bv.T
+        u = (ru[None, None] + rhos[None, :, None] * tu[:, None]).reshape(-1, xs.shape[0]) * level.scale
+        v = (rv[None, None] + rhos[None, :, None] * tv[:, None]).reshape(-1, xs.shape[0]) * level.scale
+        owner = field.idx[np.arange(xs.shape[0]), np.argmax(field.wts, axis=1)]
+        npatch = field.num_patches
+        scores = patch_scores(level.x, level.y, level.tau, level.pol, u, v, owner, npatch,
+                              (level.loss.height, level.loss.width), c.eps)
+        counter[0] += u.shape[0]
+        scores = scores.reshape(dirs.shape[0], rhos.size, npatch)
+        best = scores.min(axis=1).sum(axis=1)
+        counts = np.bincount(owner, minlength=npatch)
+        good = counts >= c.sweep_min_events
+        starts = []
+        for d in np.argsort(best)[: max(1, c.rigid_starts)]:
+            rho = rhos[np.argmin(scores[d], axis=0)]
+            fill = float(np.median(rho[good])) if good.any() else float(rhos[len(rhos) // 2])
+            rho = np.where(good, rho, fill)
+            if not np.any(rho > 0):
+                rho = np.full(npatch, rhos[1] if rhos.size > 1 else 1.0 / max(cam.fx, cam.fy))
+            starts.append((omega - float(np.median(rho)) * comp[d], dirs[d], rho.reshape(grid.grid_shape)))
+        return starts
+
+    def _rigid_levels(self, win: _Window, omega, direction, rho, counter, levels=None, prev_grid=None):
+        """Joint L-BFGS over theta = (w (3), m (3), rho (P)) with v = m / |m| (|v| = 1 per window), on the
+        depth levels ``levels`` (indices, default all); returns (w, v, rho, grid, iterations, objective)."""
+        c = self.config
+        cam = self.camera
+        bounds_w = self._omega_bounds()
+        rmax = self._rho_max()
+        its = 0
+        fun_value = float("nan")
+        fscale = max(cam.fx, cam.fy)
+        m = np.asarray(direction, np.float64)
+        specs = list(zip(c.depth_patch_sizes, c.rigid_scales, c.rigid_max_events, c.rigid_max_iter, strict=True))
+        for size, scale, cap, iters in (specs if levels is None else [specs[i] for i in levels]):
+            grid = PatchGrid(self.shape, float(size), "bilinear")
+            if prev_grid is not None and prev_grid.grid_shape != grid.grid_shape:
+                rho = grid.resample_from(prev_grid, np.stack([rho, rho]))[0]
+            prev_grid = grid
+            level, xs, ys = self._level(win, grid, scale, cap)
+            field = RigidField(cam, xs, ys, grid)
+            npatch = field.num_patches
+            gshape = grid.grid_shape
+
+            def fun(theta, level=level, field=field, npatch=npatch, gshape=gshape):
+                # theta = (fx w, m, fx rho): pixels per window, all of order one
+                counter[0] += 1
+                w, mm, r = theta[:3] / fscale, theta[3:6], theta[6:] / fscale
+                norm = float(np.linalg.norm(mm))
+                vel = mm / norm
+                value, gu, gv = level.time_loss(*field.flow(w, vel, r))
+                gw, gvel, gr = field.vjp(gu, gv)
+                gm = (gvel - vel * float(vel @ gvel)) / norm
+                grad = np.concatenate([gw / fscale, gm, gr.ravel() / fscale])
+                if c.depth_smooth_weight > 0 and npatch > 1:
+                    s, gs = charbonnier_smoothness(theta[6:].reshape((1,) + gshape), c.depth_smooth_eps,
+                                                   c.depth_smooth_weight / npatch)
+                    value += s
+                    grad[6:] += gs.ravel()
+                return value, grad
+
+            lo_w = np.array([b[0] for b in bounds_w])
+            hi_w = np.array([b[1] for b in bounds_w])
+            theta0 = np.concatenate([fscale * np.clip(omega, lo_w, hi_w), m, fscale * np.clip(rho.ravel(), 0.0, rmax)])
+            bounds = ([(fscale * a, fscale * b) for a, b in bounds_w] + [(-2.0, 2.0)] * 3
+                      + [(0.0, fscale * rmax)] * npatch)
+            res = minimize(fun, theta0, jac=True, method="L-BFGS-B", bounds=bounds,
+                           options={"maxiter": iters, "ftol": c.rigid_ftol, "gtol": 1e-12, "maxcor": 10})
+            res.x[:3] /= fscale
+            res.x[6:] /= fscale
+            omega, m, rho = res.x[:3], res.x[3:6], res.x[6:].reshape(gshape)
+            m = m / np.linalg.norm(m)
+            its += int(res.nit)
+            fun_value = float(res.fun)
+        return omega, m, rho, prev_grid, its, fun_value
+
+    def _solve(self, events: Events, t0_s: float, t1_s: float) -> EgomotionResult:
+        start = time.perf_counter()
+        win = self._prepare(events, t0_s, t1_s)
+        if isinstance(win, str):
+            return self._flagged(win, len(events), start, t0_s, t1_s)
+        counter = [0]
+        omega, its = self._solve_rotation(win, counter)
+        out = self._solve_rigid(win, omega, counter)
+        omega, vel, rho, grid, its2 = out[:5]
+        full, xs, ys = self._full_loss(win)
+        zero = np.zeros(xs.shape[0])
+        before = full(zero, zero)
+        after = full(*RigidField(self.camera, xs, ys, grid).flow(omega, vel, rho))
+        h, w = self.shape
+        status = "ok"
+        if not after < before * (1.0 - self.config.min_improvement):
+            omega, vel, rho, after, status = np.zeros(3), np.zeros(3), np.zeros_like(rho), before, "no_motion"
+        dense_rho = grid.dense(np.stack([rho, rho]))[0]
+        w_s = omega / win.duration
+        # |v| = 1 per second: the per-window inverse depth rho (|v| = 1 per window) times 1 / duration
+        rho_s = dense_rho / win.duration
+        flow = rigid_flow_dense(self.camera, w_s, vel, rho_s).astype(np.float32)
+        return EgomotionResult(float(t0_s), float(t1_s), flow, w_s, vel, rho_s.astype(np.float32), before, after,
+                               its + its2, counter[0], time.perf_counter() - start, status, len(events))
+
+    def _solve_rigid(self, win: _Window, omega: np.ndarray, counter):
+        c = self.config
+        grid0 = PatchGrid(self.shape, float(c.depth_patch_sizes[0]), "bilinear")
+        starts = self._sweep(win, omega, grid0, counter)
+        # the first depth level from each start; the rest from the best (the rotation / translation
+        # ambiguity leaves several close minima; the lowest objective wins)
+        firsts = [self._rigid_levels(win, w0, d, r, counter, levels=[0]) for w0, d, r in starts]
+        best = min(firsts, key=lambda f: f[5])
+        its = sum(f[4] for f in firsts)
+        if len(c.depth_patch_sizes) == 1:
+            return best[:4] + (its,)
+        w, v, r, g, it, _ = self._rigid_levels(win, best[0], best[1], best[2], counter,
+                                               levels=range(1, len(c.depth_patch_sizes)), prev_grid=best[3])
+        return w, v, r, g, its + it
+
+
+def solve_rotation(events: Events, t0_s: float, t1_s: float, camera: PinholeCamera,
+                   config: EgomotionConfig = EgomotionConfig()) -> EgomotionResult:
+    """Angular velocity of one window (see the module docstring)."""
+    return RotationSolver(camera, config).solve(events, t0_s, t1_s)
+
+
+def solve_egomotion(events: Events, t0_s: float, t1_s: float, camera: PinholeCamera,
+                    config: EgomotionConfig = EgomotionConfig()) -> EgomotionResult:
+    """Rigid motion of one window (monocular: |v| = 1; see the module docstring)."""
+    return EgomotionSolver(camera, config).solve(events, t0_s, t1_s)

@@ -1,0 +1,151 @@
+"""Flicker filter: drop the events of pixels that fire periodically (lamps on mains power).
+
+A flickering light makes its pixels fire ON events on every rising half period and OFF events on
+every falling one, phase-locked to the flicker. A pixel's polarity-weighted phasor at frequency f,
+
+    c(q) = | sum_{i at q} p_i exp(-2 pi i f t_i) | / n(q)          (p_i in {-1, +1})
+
+is then close to 1 (ON and OFF events half a period apart add up), whereas events caused by motion
+have unrelated phases and ``c ~ 1 / sqrt(n)``. Pixels with at least ``min_events`` events and
+``c >= min_coherence`` are flagged; their events are removed. The motion-compensation loss has no
+model for such events (they sit still and fire all the time; the paper names this as future work).
+
+The frequency is known (``frequency_hz``, e.g. 100 or 120 Hz) or detected
+(:func:`detect_flicker_frequency`): the candidate maximising the summed phasor magnitude over the
+busiest pixels.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .events import Events
+
+__all__ = ["FlickerFiltered", "detect_flicker_frequency", "flicker_coherence", "flicker_pixels",
+           "remove_flicker"]
+
+
+def _pixel_index(events: Events) -> tuple[np.ndarray, int, tuple[int, int]]:
+    if events.sensor_size is None:
+        raise ValueError("the flicker filter needs events with a sensor size")
+    h, w = events.sensor_size
+    xi = np.clip(np.round(events.x).astype(np.int64), 0, w - 1)
+    yi = np.clip(np.round(events.y).astype(np.int64), 0, h - 1)
+    return yi * w + xi, h * w, (h, w)
+
+
+def flicker_coherence(events: Events, frequency_hz: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per-pixel phasor coherence ``c`` (H, W) float64 in [0, 1] at ``frequency_hz`` and event counts (H, W)."""
+    if not (np.isfinite(frequency_hz) and frequency_hz > 0):
+        raise ValueError(f"frequency_hz must be a positive number, got {frequency_hz!r}")
+    idx, npix, shape = _pixel_index(events)
+    t = events.t - (events.t[0] if len(events) else 0.0)
+    phase = 2.0 * np.pi * float(frequency_hz) * t
+    p = events.p.astype(np.float64)
+    re = np.bincount(idx, p * np.cos(phase), minlength=npix)
+    im = np.bincount(idx, p * np.sin(phase), minlength=npix)
+    n = np.bincount(idx, minlength=npix)
+    c = np.hypot(re, im) / np.maximum(n, 1)
+    return c.reshape(shape), n.reshape(shape)
+
+
+def flicker_pixels(events: Events, frequency_hz: float, min_events: int = 4,
+                   min_coherence: float = 0.6, min_periods: float = 1.5) -> np.ndarray:
+    """(H, W) bool mask of pixels firing periodically at ``frequency_hz``: at least ``min_events``
+    events, at least two of each polarity, spread over at least ``min_periods`` flicker periods, with
+    phasor coherence >= ``min_coherence`` (see the module docstring). The polarity and span tests keep
+    an edge passing a pixel (a burst of one polarity, coherent at any low frequency) out."""
+    if min_events < 2 or not (0 < min_coherence <= 1) or min_periods < 0:
+        raise ValueError("min_events must be >= 2, min_coherence in (0, 1], min_periods >= 0")
+    c, n = flicker_coherence(events, frequency_hz)
+    idx, npix, shape = _pixel_index(events)
+    on = np.bincount(idx, events.p > 0, minlength=npix).reshape(shape)
+    first = np.full(npix, np.inf)
+    last = np.full(npix, -np.inf)
+    np.minimum.at(first, idx, events.t)
+    np.maximum.at(last, idx, events.t)
+    span = (last - first).reshape(shape)
+    return ((n >= min_events) & (c >= min_coherence) & (on >= 2) & (n - on >= 2)
+            & (span >= min_periods / float(frequency_hz)))
+
+
+def detect_flicker_frequency(events: Events, candidates_hz=None, busiest_fraction: float = 0.02,
+                             max_events: int = 20000) -> tuple[float, float]:
+    """(frequency in Hz, score) of the candidate (default 50-300 Hz in 1 Hz steps) that maximises the
+    summed phasor magnitude over the busiest ``busiest_fraction`` of the pixels with events (at most
+    ``max_events`` of their events), relative to the number of events (score in [0, 1])."""
+    cands = np.arange(50.0, 301.0) if candidates_hz is None else np.asarray(candidates_hz, np.float64).ravel()
+    if cands.size == 0 or np.any(~(cands > 0)):
+        raise ValueError("candidates_hz must be positive frequencies")
+    if len(events) == 0:
+        return float("nan"), 0.0
+    idx, npix, _ = _pixel_index(events)
+    n = np.bincount(idx, minlength=npix)
+    active = np.flatnonzero(n)
+    k = max(1, int(np.ceil(busiest_fraction * active.size)))
+    busy = active[np.argsort(n[active])[-k:]]
+    sel = np.flatnonzero(np.isin(idx, busy))[:max_events]
+    _, local = np.unique(idx[sel], return_inverse=True)
+    t = events.t[sel] - events.t[0]
+    p = events.p[sel].astype(np.float64)
+    m = int(local.max()) + 1
+    best, best_score = float(cands[0]), -1.0
+    for f in cands:
+        ph = 2.0 * np.pi * f * t
+        re = np.bincount(local, p * np.cos(ph), minlength=m)
+        im = np.bincount(local, p * np.sin(ph), minlength=m)
+        score = float(np.hypot(re, im).sum() / sel.size)
+        if score > best_score:
+            best, best_score = float(f), score
+    return best, best_score
+
+
+def remove_flicker(events: Events, frequency_hz: float | None = None, min_events: int = 4,
+                   min_coherence: float = 0.6, min_detection_score: float = 0.75):
+    """(events without the flickering pixels' events, (H, W) mask, frequency used or NaN).
+
+    ``frequency_hz=None`` detects it (:func:`detect_flicker_frequency`); when the detection's score
+    is below ``min_detection_score`` nothing is removed.
+    """
+    if len(events) == 0:
+        h, w = events.sensor_size or (0, 0)
+        return events, np.zeros((h, w), bool), float("nan")
+    if frequency_hz is None:
+        frequency_hz, score = detect_flicker_frequency(events)
+        if score < min_detection_score:
+            return events, np.zeros(events.sensor_size, bool), float("nan")
+    mask = flicker_pixels(events, frequency_hz, min_events, min_coherence)
+    idx, _, _ = _pixel_index(events)
+    keep = ~mask.ravel()[idx]
+    return _subset(events, keep), mask, float(frequency_hz)
+
+
+def _subset(events: Events, keep: np.ndarray) -> Events:
+    from .events import from_arrays
+
+    return from_arrays(events.x[keep], events.y[keep], events.t[keep], events.p[keep], events.sensor_size,
+                       time_unit="s")
+
+
+@dataclass(frozen=True)
+class FlickerFiltered:
+    """A solver (``solve(events, t0_s, t1_s, sensor_size)``) whose windows are flicker-filtered first.
+
+    The result gains ``flicker_pixels`` (number of pixels removed) in its extras when it has an
+    ``extras`` dict field.
+    """
+
+    solver: object
+    frequency_hz: float | None = None
+    min_events: int = 4
+    min_coherence: float = 0.6
+
+    def __call__(self, events: Events, t0_s: float, t1_s: float, sensor_size=None):
+        kept, mask, _ = remove_flicker(events, self.frequency_hz, self.min_events, self.min_coherence)
+        result = self.solver(kept, t0_s, t1_s, sensor_size)
+        extras = getattr(result, "extras", None)
+        if isinstance(extras, dict):
+            extras["flicker_pixels"] = np.int64(mask.sum())
+        return result

@@ -1,0 +1,128 @@
+"""Egomotion motion models: camera velocity (and inverse depth) -> per-event flow, with exact vjp.
+
+The instantaneous motion field of a static scene seen by a camera with angular velocity ``w`` and
+linear velocity ``v`` (both in the camera's own frame; a scene point moves as ``dP/dt = -v - w x P``),
+at normalised coordinates ``(xn, yn)`` with inverse depth ``rho = 1 / Z`` (Longuet-Higgins & Prazdny;
+the rigid field the paper's egomotion network renders, Zhu et al. 2019 sec. 4):
+
+    du_n = rho (-v_x + xn v_z) + xn yn w_x - (1 + xn^2) w_y + yn w_z
+    dv_n = rho (-v_y + yn v_z) + (1 + yn^2) w_x - xn yn w_y - xn w_z
+
+and in pixels ``u = fx du_n``, ``v = fy dv_n``. The solvers use per-window units: ``w`` in radians per
+window, ``v`` in depth units per window, so the fields are in pixels per window, the loss kernels'
+unit (:mod:`cmax.loss_kernels`). Both fields are linear in ``w`` and ``v``; the rigid field is
+bilinear in ``(v, rho)``, so every gradient is an exact chain rule onto ``dL/du, dL/dv``.
+
+* :class:`RotationField`: 3 parameters ``w``.
+* :class:`RigidField`: ``w``, ``v`` and an inverse depth per patch of a :class:`~cmax.patch_model.PatchGrid`
+  (bilinear between patch centres with the ``bilinear`` model).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .camera import PinholeCamera
+from .patch_model import PatchGrid
+
+__all__ = ["RigidField", "RotationField", "rigid_flow_dense", "rotation_basis", "translation_basis"]
+
+
+def rotation_basis(camera: PinholeCamera, x, y) -> tuple[np.ndarray, np.ndarray]:
+    """(Bu, Bv), each (N, 3): pixel flow of unit angular velocity about each axis, ``u = Bu @ w``."""
+    xn, yn = camera.normalize(np.ravel(x), np.ravel(y))
+    bu = camera.fx * np.stack([xn * yn, -(1.0 + xn * xn), yn], axis=1)
+    bv = camera.fy * np.stack([1.0 + yn * yn, -xn * yn, -xn], axis=1)
+    return bu, bv
+
+
+def translation_basis(camera: PinholeCamera, x, y) -> tuple[np.ndarray, np.ndarray]:
+    """(Au, Av), each (N, 3): pixel flow of unit linear velocity at unit inverse depth, ``u = rho Au @ v``."""
+    xn, yn = camera.normalize(np.ravel(x), np.ravel(y))
+    zero = np.zeros_like(xn)
+    au = camera.fx * np.stack([-np.ones_like(xn), zero, xn], axis=1)
+    av = camera.fy * np.stack([zero, -np.ones_like(xn), yn], axis=1)
+    return au, av
+
+
+def _vec3(a, name: str) -> np.ndarray:
+    arr = np.asarray(a, dtype=np.float64).ravel()
+    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be 3 finite numbers, got {a!r}")
+    return arr
+
+
+class RotationField:
+    """Rotational flow of points (x, y) (pixels): ``flow(w) -> (u, v)`` and ``vjp(gu, gv) -> dL/dw``."""
+
+    def __init__(self, camera: PinholeCamera, x, y) -> None:
+        self.bu, self.bv = rotation_basis(camera, x, y)
+
+    def flow(self, w) -> tuple[np.ndarray, np.ndarray]:
+        """Per-point flow (N,), (N,) in pixels per unit of time of ``w`` (3,)."""
+        w = _vec3(w, "w")
+        return self.bu @ w, self.bv @ w
+
+    def vjp(self, gu, gv) -> np.ndarray:
+        """dL/dw (3,) from dL/du, dL/dv (N,)."""
+        return self.bu.T @ np.asarray(gu, np.float64) + self.bv.T @ np.asarray(gv, np.float64)
+
+
+class RigidField:
+    """Rigid flow of points (x, y) for ``w`` (3,), ``v`` (3,) and inverse depth per patch ``rho`` (gh, gw).
+
+    ``flow(w, v, rho) -> (u, v)``; ``vjp(gu, gv) -> (dL/dw, dL/dv, dL/drho)`` at the last ``flow`` call's
+    parameters (the field is bilinear in ``v`` and ``rho``).
+    """
+
+    def __init__(self, camera: PinholeCamera, x, y, grid: PatchGrid) -> None:
+        self.grid = grid
+        self.bu, self.bv = rotation_basis(camera, x, y)
+        self.au, self.av = translation_basis(camera, x, y)
+        s = grid.sampler(np.ravel(x), np.ravel(y))
+        self.idx, self.wts, self.num_patches = s.idx, s.wts, s.num_patches
+        self._last = None
+
+    def point_inverse_depth(self, rho) -> np.ndarray:
+        """Per-point inverse depth (N,) of the patch values ``rho`` (gh, gw)."""
+        r = np.asarray(rho, dtype=np.float64).ravel()
+        if r.size != self.num_patches:
+            raise ValueError(f"rho must have {self.num_patches} entries (grid {self.grid.grid_shape}), got {r.size}")
+        return np.sum(self.wts * r[self.idx], axis=1)
+
+    def flow(self, w, v, rho) -> tuple[np.ndarray, np.ndarray]:
+        w, v = _vec3(w, "w"), _vec3(v, "v")
+        r = self.point_inverse_depth(rho)
+        tu, tv = self.au @ v, self.av @ v
+        self._last = (v, r, tu, tv)
+        return self.bu @ w + r * tu, self.bv @ w + r * tv
+
+    def vjp(self, gu, gv):
+        if self._last is None:
+            raise RuntimeError("vjp needs a flow() call first")
+        v, r, tu, tv = self._last
+        gu = np.asarray(gu, np.float64)
+        gv = np.asarray(gv, np.float64)
+        gw = self.bu.T @ gu + self.bv.T @ gv
+        gvel = self.au.T @ (r * gu) + self.av.T @ (r * gv)
+        gr = gu * tu + gv * tv
+        grho = np.bincount(self.idx.ravel(), (self.wts * gr[:, None]).ravel(), minlength=self.num_patches)
+        return gw, gvel, grho.reshape(self.grid.grid_shape)
+
+
+def rigid_flow_dense(camera: PinholeCamera, w, v=None, inverse_depth=None) -> np.ndarray:
+    """Dense (2, H, W) flow at every pixel centre of ``w`` (3,), and ``v`` (3,) with a per-pixel
+    ``inverse_depth`` (H, W) (or a scalar); pixels per unit of time of the velocities."""
+    h, wd = camera.sensor_size
+    yy, xx = np.mgrid[0:h, 0:wd]
+    bu, bv = rotation_basis(camera, xx, yy)
+    w = _vec3(w, "w")
+    u, vv = bu @ w, bv @ w
+    if v is not None:
+        v = _vec3(v, "v")
+        rho = np.broadcast_to(np.asarray(0.0 if inverse_depth is None else inverse_depth, np.float64),
+                              (h, wd)).ravel()
+        au, av = translation_basis(camera, xx, yy)
+        u = u + rho * (au @ v)
+        vv = vv + rho * (av @ v)
+    return np.stack([u, vv]).reshape(2, h, wd)

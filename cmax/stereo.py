@@ -1,0 +1,208 @@
+"""Stereo egomotion: the monocular rigid solve of the left window, made metric by the right window.
+
+The monocular solve (:class:`cmax.egomotion.EgomotionSolver`) gives ``w``, the direction of ``v``
+(|v| = 1 m/s by convention) and the inverse depth ``rho_1`` for that speed. The true speed ``k`` (m/s)
+makes the inverse depth ``rho = rho_1 / k`` (1/m) and, in a rectified pair with baseline ``b`` (the
+right camera at +b along x), the disparity ``d = fx b rho = fx b rho_1 / k``: a left pixel (x, y) is
+seen by the right camera at ``(x - (cx_l - cx_r) - d, y)``.
+
+``k`` is found by maximising the normalised cross-correlation of two motion-compensated images at
+the middle of the window: the left events warped by their flow and shifted by their disparity, and
+the right events warped by the flow at their own pixel (the same rigid motion seen from 10 cm away;
+the small ``w x b`` and disparity terms of the right flow are neglected), both splatted per
+polarity (:func:`cmax.loss_kernels.splat`) and blurred by ``blur_px``. Candidates ``k`` lie on a
+geometric grid; the best is refined by a parabola in ``log k``. Then ``v = k v_1`` (m/s) and
+``inverse_depth = rho_1 / k`` (1/m) are metric. Finally each ``patch_px`` patch scales its inverse
+depth by the factor (0.4 to 2.5) whose disparity correlates the two images best on that patch (plain
+stereo matching, started from the monocular depth), interpolated bilinearly between patch centres;
+the speed becomes the event-weighted median over the refined patches of ``k / factor`` (the monocular
+depth's error in shape would otherwise bias the single ``k``).
+
+Flags (the monocular result is returned, scale unknown, depth stored as relative): ``no_right_events``
+(fewer than ``min_events`` right events), ``stereo_ambiguous`` (the correlation peak is at the edge of
+the speed grid or not above the zero-disparity correlation); and the monocular flags.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+
+import numpy as np
+from scipy.ndimage import gaussian_filter
+
+from .camera import CameraError, PinholeCamera
+from .egomotion import EgomotionConfig, EgomotionResult, EgomotionSolver
+from .events import Events
+from .loss_kernels import sample, splat
+from .patch_model import PatchGrid
+
+__all__ = ["DEFAULT_SPEEDS_M_PER_S", "StereoEgomotionSolver"]
+
+#: Candidate camera speeds of the scale search: 1 cm/s to 30 m/s, 97 steps (about 8.7 % apart).
+DEFAULT_SPEEDS_M_PER_S = np.geomspace(0.01, 30.0, 97)
+
+
+def _ncc(a: np.ndarray, b: np.ndarray) -> float:
+    a = a - a.mean()
+    b = b - b.mean()
+    den = float(np.sqrt((a * a).sum() * (b * b).sum()))
+    return float((a * b).sum() / den) if den > 0 else 0.0
+
+
+class StereoEgomotionSolver:
+    """Metric egomotion and depth of a left window with its right window.
+
+    Args:
+        left, right: rectified cameras of one size; ``right.baseline_m`` > 0 (from
+            :meth:`PinholeCamera.from_calibration` of the right camera).
+        right_source: the right camera's events: an :class:`~cmax.events.Events`, or anything with
+            ``events_between_times(t0_s, t1_s)`` (``eval.mvsec.MvsecData``); may be None when every call
+            passes ``right_events``.
+        config: the monocular solver's settings (default :class:`EgomotionConfig`).
+        speeds_m_per_s: the candidate speeds (m/s; default :data:`DEFAULT_SPEEDS_M_PER_S`).
+        blur_px: Gaussian blur of the compared images.
+        patch_px: patches of the per-patch depth refinement.
+    """
+
+    method = "stereo-egomotion"
+
+    def __init__(self, left: PinholeCamera, right: PinholeCamera, right_source=None,
+                 config: EgomotionConfig | None = None, speeds_m_per_s=None, blur_px: float = 1.0,
+                 patch_px: int = 32) -> None:
+        config = EgomotionConfig() if config is None else config
+        speeds_m_per_s = DEFAULT_SPEEDS_M_PER_S if speeds_m_per_s is None else speeds_m_per_s
+        if left.sensor_size != right.sensor_size:
+            raise CameraError(f"left and right cameras differ in size: {left.sensor_size} vs {right.sensor_size}")
+        if not right.baseline_m > 0:
+            raise CameraError(f"the right camera needs a positive baseline (P[0, 3] = -fx b), got "
+                              f"{right.baseline_m} m; is it the left camera's calibration?")
+        speeds = np.asarray(speeds_m_per_s, dtype=np.float64)
+        if speeds.ndim != 1 or speeds.size < 3 or np.any(~(speeds > 0)) or np.any(np.diff(speeds) <= 0):
+            raise ValueError("speeds_m_per_s must be >= 3 increasing positive speeds")
+        self.left, self.right = left, right
+        self.right_source = right_source
+        self.config = config
+        self.speeds = speeds
+        self.blur_px = float(blur_px)
+        self.mono = EgomotionSolver(left, config)
+        self.patch_px = int(patch_px)
+        if self.patch_px < 4:
+            raise ValueError(f"patch_px must be >= 4, got {patch_px}")
+        self._grid = PatchGrid(left.sensor_size, float(self.patch_px), "bilinear")
+        self.refine_factors = np.geomspace(0.4, 2.5, 33)
+        self.refine_min_events = 50
+        self.refine_min_ncc = 0.2
+
+    def _right_events(self, t0_s: float, t1_s: float) -> Events:
+        src = self.right_source
+        if src is None:
+            raise ValueError("no right_source and no right_events given")
+        if isinstance(src, Events):
+            return src.slice_time(t0_s, t1_s)
+        return src.events_between_times(t0_s, t1_s)
+
+    def __call__(self, events: Events, t0_s: float, t1_s: float, sensor_size=None) -> EgomotionResult:
+        """The driver's solver interface (``cmax.driver.run_windows``)."""
+        if sensor_size is not None:
+            self.left.check_sensor_size(sensor_size)
+        return self.solve(events, t0_s, t1_s)
+
+    def _patch_of(self, x, y) -> np.ndarray:
+        p = self.patch_px
+        gh, gw = self._grid.grid_shape
+        return (np.clip((y // p).astype(np.int64), 0, gh - 1) * gw + np.clip((x // p).astype(np.int64), 0, gw - 1))
+
+    def _patch_sums(self, img: np.ndarray) -> np.ndarray:
+        """Sums of an (H, W) image over the patches of ``patch_px`` (gh, gw) (zero padded)."""
+        gh, gw = self._grid.grid_shape
+        p = self.patch_px
+        pad = np.zeros((gh * p, gw * p))
+        pad[: img.shape[0], : img.shape[1]] = img
+        return pad.reshape(gh, p, gw, p).sum(axis=(1, 3))
+
+    def _refine(self, left_image, target: np.ndarray, counts: np.ndarray) -> np.ndarray:
+        """Per-patch factor (gh, gw) on the inverse depth that maximises the patch's correlation of the
+        shifted left image ``left_image(factor)`` with ``target`` (factors ``refine_factors``; patches with
+        fewer than ``refine_min_events`` left events, or no correlation above ``refine_min_ncc``, keep 1)."""
+        gh, gw = self._grid.grid_shape
+        b = target.sum(axis=0)
+        n = float(self.patch_px ** 2)
+        sb, sbb = self._patch_sums(b), self._patch_sums(b * b)
+        best = np.full((gh, gw), -np.inf)
+        gamma = np.ones((gh, gw))
+        for g in self.refine_factors:
+            a = left_image(g).sum(axis=0)
+            sa, saa, sab = self._patch_sums(a), self._patch_sums(a * a), self._patch_sums(a * b)
+            den = np.sqrt(np.maximum(saa - sa * sa / n, 0) * np.maximum(sbb - sb * sb / n, 0))
+            ncc = np.where(den > 0, (sab - sa * sb / n) / np.where(den > 0, den, 1.0), -1.0)
+            better = ncc > best
+            best = np.where(better, ncc, best)
+            gamma = np.where(better, g, gamma)
+        ok = (counts.reshape(gh, gw) >= self.refine_min_events) & (best >= self.refine_min_ncc)
+        return np.where(ok, gamma, 1.0)
+
+    def solve(self, events: Events, t0_s: float, t1_s: float, right_events: Events | None = None) -> EgomotionResult:
+        start = time.perf_counter()
+        mono = self.mono.solve(events, t0_s, t1_s)
+        if mono.status != "ok":
+            return mono
+        right = self._right_events(t0_s, t1_s) if right_events is None else right_events
+        self.right.check_sensor_size(right.sensor_size)
+        if len(right) < max(1, self.config.min_events):
+            return replace(mono, status="no_right_events", seconds=time.perf_counter() - start)
+        duration = float(t1_s) - float(t0_s)
+        shape = self.left.sensor_size
+        flow = mono.flow_px_per_s.astype(np.float64)
+        rho1 = mono.inverse_depth.astype(np.float64)
+
+        def prep(ev: Events):
+            x = ev.x.astype(np.float64)
+            y = ev.y.astype(np.float64)
+            tau = (ev.t - float(t0_s)) / duration
+            pol = (ev.p <= 0).astype(np.int64)
+            u = sample(flow[0], x, y)
+            v = sample(flow[1], x, y)
+            return x + (0.5 - tau) * u * duration, y + (0.5 - tau) * v * duration, pol, x, y
+
+        lx, ly, lpol, x0, y0 = prep(events)
+        rx, ry, rpol, _, _ = prep(right)
+        lrho = sample(rho1, x0, y0)
+
+        def image(xw, yw, pol):
+            img = splat(xw, yw, shape, pol, num_channels=2)
+            return gaussian_filter(img, (0, self.blur_px, self.blur_px)) if self.blur_px > 0 else img
+
+        target = image(rx, ry, rpol)
+        shift = self.left.cx - self.right.cx
+        fb = self.left.fx * self.right.baseline_m
+        scores = np.array([_ncc(image(lx - shift - fb * lrho / k, ly, lpol), target) for k in self.speeds])
+        at_zero = _ncc(image(lx - shift, ly, lpol), target)
+        j = int(np.argmax(scores))
+        extras = {"stereo_ncc": np.float64(scores[j]), "stereo_ncc_zero_disparity": np.float64(at_zero)}
+        if j in (0, self.speeds.size - 1) or not scores[j] > at_zero:
+            return replace(mono, status="stereo_ambiguous", seconds=time.perf_counter() - start,
+                           extras={**mono.extras, **extras})
+        lk = np.log(self.speeds[j - 1: j + 2])
+        s = scores[j - 1: j + 2]
+        den = s[0] - 2 * s[1] + s[2]
+        offset = 0.5 * (s[0] - s[2]) / den if den < 0 else 0.0
+        k = float(np.exp(lk[1] + np.clip(offset, -1.0, 1.0) * (lk[2] - lk[1])))
+        gh, gw = self._grid.grid_shape
+        counts = np.bincount(self._patch_of(x0, y0), minlength=gh * gw)
+        gamma = self._refine(lambda g: image(lx - shift - fb * lrho * g / k, ly, lpol), target, counts)
+        refined = gamma != 1.0
+        extras["stereo_refined_patches"] = np.int64(np.count_nonzero(refined))
+        dense_gamma = self._grid.dense(np.stack([gamma, gamma]))[0]
+        inverse_depth = (rho1 * dense_gamma / k).astype(np.float32)
+        # the speed: each refined patch says k / gamma; their event-weighted median
+        speed = k
+        if refined.any():
+            ratios = k / gamma[refined]
+            weights = counts.reshape(gamma.shape)[refined].astype(np.float64)
+            order = np.argsort(ratios)
+            cum = np.cumsum(weights[order])
+            speed = float(ratios[order][np.searchsorted(cum, 0.5 * cum[-1])])
+        extras["stereo_global_speed_m_per_s"] = np.float64(k)
+        return replace(mono, linear_velocity=mono.linear_velocity * speed, inverse_depth=inverse_depth, metric=True,
+                       seconds=mono.seconds + time.perf_counter() - start, extras={**mono.extras, **extras})

@@ -1,0 +1,39 @@
+import numpy as np
+import pytest
+
+from cmax.camera import CameraError, PinholeCamera
+from eval.calibration import MVSEC_INDOOR_FLYING_LEFT, MVSEC_INDOOR_FLYING_RIGHT
+
+CAM = PinholeCamera(200.0, 210.0, 170.0, 125.0, (260, 346))
+
+
+def test_project_backproject_roundtrip_and_hand_values():
+    x, y, z = CAM.project([[1.0, -0.5, 2.0]])
+    assert x[0] == pytest.approx(200.0 * 0.5 + 170.0) and y[0] == pytest.approx(210.0 * -0.25 + 125.0)
+    assert z[0] == 2.0
+    rng = np.random.default_rng(0)
+    px, py, d = rng.uniform(0, 346, 50), rng.uniform(0, 260, 50), rng.uniform(0.5, 20, 50)
+    qx, qy, qz = CAM.project(CAM.backproject(px, py, d))
+    np.testing.assert_allclose(qx, px, atol=1e-9)
+    np.testing.assert_allclose(qy, py, atol=1e-9)
+    np.testing.assert_allclose(qz, d)
+    np.testing.assert_allclose(CAM.K @ np.array([1.0, -0.5, 2.0]) / 2.0, [x[0], y[0], 1.0])
+
+
+def test_from_calibration_reads_rectified_projection_and_baseline():
+    left = PinholeCamera.from_calibration(MVSEC_INDOOR_FLYING_LEFT)
+    p = MVSEC_INDOOR_FLYING_LEFT.projection_matrix
+    assert (left.fx, left.fy, left.cx, left.cy) == (p[0, 0], p[1, 1], p[0, 2], p[1, 2])
+    assert left.sensor_size == (260, 346) and left.baseline_m == pytest.approx(0.0, abs=1e-12)
+    right = PinholeCamera.from_calibration(MVSEC_INDOOR_FLYING_RIGHT)
+    assert 0.05 < right.baseline_m < 0.15
+
+
+def test_bad_input():
+    with pytest.raises(CameraError, match="fx, fy > 0"):
+        PinholeCamera(0.0, 1.0, 0.0, 0.0, (10, 10))
+    with pytest.raises(CameraError, match="wrong calibration"):
+        CAM.check_sensor_size((180, 240))
+    CAM.check_sensor_size((260, 346))
+    with pytest.raises(CameraError, match="Z > 0"):
+        CAM.project([[0.0, 0.0, -1.0]])

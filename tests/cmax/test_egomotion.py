@@ -1,0 +1,159 @@
+"""Rotation and rigid egomotion solvers on synthetic windows with known motion and a short simulation."""
+
+import numpy as np
+import pytest
+from scipy.ndimage import map_coordinates
+
+from cmax.camera import CameraError, PinholeCamera
+from cmax.egomotion import EgomotionConfig, EgomotionSolver, RotationSolver, sphere_directions
+from cmax.events import from_arrays
+from cmax.motion_models import rigid_flow_dense
+from cmax.stereo import StereoEgomotionSolver
+from cmax.synthetic import make_texture, make_window
+
+SHAPE = (180, 240)
+CAM = PinholeCamera(200.0, 200.0, (SHAPE[1] - 1) / 2, (SHAPE[0] - 1) / 2, SHAPE)
+
+
+def _aee(pred, gt):
+    has = np.isfinite(gt[0])
+    return (float(np.mean(np.linalg.norm(pred[:, has] - gt[:, has], axis=0))),
+            float(np.mean(np.linalg.norm(gt[:, has], axis=0))))
+
+
+def _field_window(flow, seed=0, contrast=0.2, steps=40, shift_x=0.0):
+    """Events on integer pixels of a texture moving with the constant (2, H, W) field ``flow`` (px per
+    window, window [0, 1) s): intensity at q and time s is texture(q + (shift_x, 0) - s f(q)) (a
+    right camera of a rectified pair sees the left texture shifted by the disparity ``shift_x``)."""
+    h, w = SHAPE
+    m = 40
+    tex = make_texture((h + 2 * m, w + 2 * m), seed=seed)
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    rng = np.random.default_rng(seed)
+
+    def render(s):
+        return map_coordinates(tex, [yy - s * flow[1] + m, xx + shift_x - s * flow[0] + m], order=1,
+                               mode="reflect")
+
+    ref = render(0.0) + rng.uniform(-0.5, 0.5, (h, w)) * contrast
+    xs, ys, ts, ps = [], [], [], []
+    for k in range(1, steps + 1):
+        cur = render(k / steps)
+        for sign in (1, -1):
+            hit = sign * (cur - ref) >= contrast
+            iy, ix = np.nonzero(hit)
+            xs.append(ix)
+            ys.append(iy)
+            ts.append(np.full(ix.size, (k - 0.5) / steps))
+            ps.append(np.full(ix.size, sign))
+            ref[hit] += sign * contrast
+    t = np.concatenate(ts)
+    order = np.argsort(t, kind="stable")
+    return from_arrays(np.concatenate(xs)[order], np.concatenate(ys)[order], t[order],
+                       np.concatenate(ps)[order], SHAPE, time_unit="s")
+
+
+def test_sphere_directions_are_unit_and_spread():
+    for n in (26, 40):
+        d = sphere_directions(n)
+        np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1.0)
+        assert abs(d.mean(axis=0)).max() < 0.05
+
+
+def test_rotation_recovers_roll_of_synthetic_window():
+    # make_window's in-plane rotation w (rad per window) about the image centre is a camera roll -w
+    win = make_window("rotation", SHAPE, omega=0.06, seed=1)
+    r = RotationSolver(CAM).solve(win.events, win.t0_s, win.t1_s)
+    assert r.status == "ok"
+    np.testing.assert_allclose(r.angular_velocity_rad_per_s, [0.0, 0.0, -0.06], atol=0.003)
+    aee, mean = _aee(r.flow_px_per_s, win.flow_px_per_s)
+    assert aee <= 0.05 * mean
+    assert r.loss_after < r.loss_before
+    assert "relative_inverse_depth" not in r.extra_arrays()
+
+
+def test_rotation_recovers_3d_rotation_from_zero_start():
+    w_true = np.array([0.03, -0.02, 0.04])  # rad per window (window = 1 s)
+    ev = _field_window(rigid_flow_dense(CAM, w_true), seed=2)
+    r = RotationSolver(CAM).solve(ev, 0.0, 1.0)
+    assert np.linalg.norm(r.angular_velocity_rad_per_s - w_true) < 0.004
+    # the search is not what finds it: L-BFGS alone from zero (dither + eps in T) gets there too
+    r2 = RotationSolver(CAM, EgomotionConfig(search_steps=0)).solve(ev, 0.0, 1.0)
+    assert np.linalg.norm(r2.angular_velocity_rad_per_s - w_true) < 0.004
+
+
+def test_rigid_motion_direction_and_depth_order():
+    # camera moving forward and sideways past a near box in front of a far wall: the parallax between
+    # them tells translation from rotation (a single plane leaves that nearly ambiguous)
+    w_true = np.array([0.005, 0.01, -0.01])
+    v_true = np.array([0.6, 0.0, 0.8])
+    yy, xx = np.mgrid[0:SHAPE[0], 0:SHAPE[1]]
+    box = (abs(xx - 120) < 50) & (abs(yy - 90) < 40)
+    rho = np.where(box, 0.12, 0.03)  # per window, |v| = 1 per window
+    ev = _field_window(rigid_flow_dense(CAM, w_true, v_true, rho), seed=3)
+    r = EgomotionSolver(CAM).solve(ev, 0.0, 1.0)
+    assert r.status == "ok"
+    v = r.linear_velocity
+    assert np.linalg.norm(v) == pytest.approx(1.0)
+    angle = np.degrees(np.arccos(np.clip(v @ v_true, -1, 1)))
+    assert angle < 15.0  # measured 11.6 deg (the rotation / translation ambiguity of a narrow view)
+    assert np.linalg.norm(r.angular_velocity_rad_per_s - w_true) < 0.012  # measured 0.0086 rad
+    extras = r.extra_arrays()
+    assert extras["relative_inverse_depth"].shape == SHAPE and "inverse_depth" not in extras
+    flow_aee, mean = _aee(r.flow_px_per_s, rigid_flow_dense(CAM, w_true, v_true, rho))
+    assert flow_aee < 0.25 * mean
+
+
+def test_stereo_makes_speed_and_depth_metric():
+    right_cam = PinholeCamera(CAM.fx, CAM.fy, CAM.cx, CAM.cy, SHAPE, baseline_m=1.0)
+    w_true = np.array([0.005, 0.01, -0.01])
+    v_true = np.array([0.6, 0.0, 0.8])  # m/s, window 1 s
+    yy, xx = np.mgrid[0:SHAPE[0], 0:SHAPE[1]]
+    rho = np.where((abs(xx - 120) < 50) & (abs(yy - 90) < 40), 0.12, 0.03)  # 1/m
+    flow = rigid_flow_dense(CAM, w_true, v_true, rho)
+    left = _field_window(flow, seed=4)
+    right = _field_window(flow, seed=4, shift_x=CAM.fx * 1.0 * rho)  # disparity fx b rho: 6 and 24 px
+    solver = StereoEgomotionSolver(CAM, right_cam, right)
+    r = solver.solve(left, 0.0, 1.0)
+    assert r.status == "ok" and r.metric
+    # measured: speed 1.42 m/s (the monocular direction is 27 deg off here and its depths are off in
+    # ratio, which biases the scale), box 0.137 1/m (+14 %), wall 0.0312 1/m (+4 %)
+    assert np.linalg.norm(r.linear_velocity) == pytest.approx(1.0, rel=0.5)
+    extras = r.extra_arrays()
+    assert "inverse_depth" in extras and "relative_inverse_depth" not in extras
+    d = r.inverse_depth
+    assert np.median(d[70:110, 90:150]) == pytest.approx(0.12, rel=0.25)
+    assert np.median(d[:, :30]) == pytest.approx(0.03, rel=0.15)
+    # a right window without events: the monocular answer, flagged
+    empty = right.slice_index(0, 0)
+    assert solver.solve(left, 0.0, 1.0, right_events=empty).status == "no_right_events"
+    with pytest.raises(CameraError, match="positive baseline"):
+        StereoEgomotionSolver(CAM, CAM, right)
+    with pytest.raises(CameraError, match="differ in size"):
+        StereoEgomotionSolver(CAM, PinholeCamera(200.0, 200.0, 10.0, 10.0, (20, 20), baseline_m=0.1))
+
+
+def test_no_motion_is_flagged_not_diverged():
+    win = make_window("static", SHAPE, seed=0)
+    for solver in (RotationSolver(CAM), EgomotionSolver(CAM)):
+        r = solver.solve(win.events, win.t0_s, win.t1_s)
+        assert r.status == "no_motion"
+        assert np.all(r.angular_velocity_rad_per_s == 0) and np.all(r.flow_px_per_s == 0)
+        assert r.loss_after == r.loss_before
+
+
+def test_bad_input():
+    win = make_window("rotation", SHAPE, omega=0.05, seed=0, max_events=500)
+    wrong = PinholeCamera(200.0, 200.0, 170.0, 130.0, (260, 346))
+    with pytest.raises(CameraError, match="wrong calibration"):
+        RotationSolver(wrong).solve(win.events, win.t0_s, win.t1_s)
+    with pytest.raises(CameraError, match="wrong calibration"):
+        RotationSolver(wrong)(win.events, win.t0_s, win.t1_s, (180, 240))
+    few = win.events.slice_index(0, 10)
+    r = EgomotionSolver(CAM).solve(few, win.t0_s, win.t1_s)
+    assert r.status == "too_few_events" and np.all(np.isnan(r.angular_velocity_rad_per_s))
+    assert RotationSolver(CAM).solve(win.events, 1.0, 1.0).status == "zero_duration"
+    with pytest.raises(TypeError, match="PinholeCamera"):
+        RotationSolver((200.0, 200.0))
+    with pytest.raises(ValueError, match="one entry per level"):
+        EgomotionConfig(max_iter=(1,))

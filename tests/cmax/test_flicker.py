@@ -1,0 +1,80 @@
+import numpy as np
+import pytest
+
+from cmax.events import from_arrays
+from cmax.flicker import FlickerFiltered, detect_flicker_frequency, flicker_coherence, flicker_pixels, remove_flicker
+from cmax.synthetic import make_window
+
+SHAPE = (120, 160)
+
+
+def _with_lamp(freq=120.0, seed=0):
+    """A moving-texture window (0.1 s) plus a 12 x 12 px lamp firing 2 ON events on each rising half
+    period and 2 OFF events on each falling one, at ``freq``, random phase jitter."""
+    win = make_window("translation", SHAPE, flow=(4.0, -2.0), duration_s=0.1, seed=seed)
+    ev = win.events
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[50:62, 70:82]
+    xs, ys, ts, ps = [], [], [], []
+    period = 1.0 / freq
+    for k in range(int(0.1 / period)):
+        for phase, pol in ((0.1, 1), (0.2, 1), (0.6, -1), (0.7, -1)):
+            t = (k + phase + rng.uniform(-0.03, 0.03, xx.size)) * period
+            xs.append(xx.ravel())
+            ys.append(yy.ravel())
+            ts.append(t)
+            ps.append(np.full(xx.size, pol))
+    x = np.concatenate([ev.x, *xs])
+    y = np.concatenate([ev.y, *ys])
+    t = np.concatenate([ev.t, *ts])
+    p = np.concatenate([ev.p, *ps])
+    order = np.argsort(t, kind="stable")
+    lamp = np.zeros(SHAPE, bool)
+    lamp[50:62, 70:82] = True
+    return from_arrays(x[order], y[order], np.clip(t[order], 0, 0.0999), p[order], SHAPE, time_unit="s"), lamp, ev
+
+
+def test_coherence_hand_values():
+    # one pixel: ON at t = 0, OFF half a period later -> phasors 1 and -(-1) = 1: coherence 1
+    ev = from_arrays([3, 5, 3, 5], [2, 4, 2, 4], [0.0, 0.0, 0.5 / 100, 1.0 / 100], [1, 1, -1, -1], (8, 8),
+                     time_unit="s")
+    c, n = flicker_coherence(ev, 100.0)
+    assert c[2, 3] == pytest.approx(1.0) and n[2, 3] == 2
+    assert c[4, 5] == pytest.approx(0.0, abs=1e-12)  # ON and OFF a whole period apart cancel
+    assert c[0, 0] == 0 and n[0, 0] == 0
+
+
+def test_lamp_found_at_known_and_detected_frequency():
+    ev, lamp, clean = _with_lamp()
+    mask = flicker_pixels(ev, 120.0)
+    assert mask[lamp].mean() >= 0.95
+    assert mask[~lamp].mean() < 0.005
+    f, score = detect_flicker_frequency(ev)
+    assert abs(f - 120.0) <= 2.0 and score > 0.75
+    kept, m2, f2 = remove_flicker(ev)
+    assert f2 == f and len(kept) <= len(ev) - 0.95 * lamp.sum() * 4 * 12
+    assert len(kept) >= 0.99 * len(clean) - (lamp.sum() * 4 * 12) * 0.05
+
+
+def test_no_flicker_removes_nothing_when_detecting():
+    win = make_window("translation", SHAPE, flow=(4.0, -2.0), duration_s=0.1, seed=1)
+    kept, mask, f = remove_flicker(win.events)
+    assert np.isnan(f) and not mask.any() and len(kept) == len(win.events)
+
+
+def test_filtered_solver_sees_no_lamp_events_and_bad_input():
+    ev, lamp, _ = _with_lamp()
+    seen = {}
+
+    def solver(events, t0, t1, size):
+        seen["n"] = len(events)
+        xi, yi = events.x.astype(int), events.y.astype(int)
+        seen["lamp"] = int(lamp[yi, xi].sum())
+        return None
+
+    FlickerFiltered(solver, 120.0)(ev, 0.0, 0.1, SHAPE)
+    assert seen["lamp"] < 0.05 * lamp.sum() * 4 * 12
+    with pytest.raises(ValueError, match="positive"):
+        flicker_coherence(ev, 0.0)
+    with pytest.raises(ValueError, match="sensor size"):
+        flicker_coherence(from_arrays([1], [1], [0.0], [1], None, time_unit="s"), 50.0)

@@ -1,0 +1,109 @@
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from cmax.camera import PinholeCamera
+from cmax.loss_kernels import TimestampLoss
+from cmax.motion_models import RigidField, RotationField, rigid_flow_dense
+from cmax.patch_model import PatchGrid
+
+CAM = PinholeCamera(200.0, 190.0, 90.0, 60.0, (120, 180))
+
+
+def _moved_points_flow(w, v, x, y, depth, dt):
+    """Pixel displacement of static points when the camera moves by R = exp(w dt), t = v dt (pose of
+    the new camera in the old one's frame): P_new = R^T (P - t)."""
+    p = CAM.backproject(x, y, depth)
+    r = Rotation.from_rotvec(np.asarray(w) * dt).as_matrix()
+    q = (p - np.asarray(v) * dt) @ r  # rows: R^T (P - t)
+    qx, qy, _ = CAM.project(q)
+    return (qx - x) / dt, (qy - y) / dt
+
+
+def test_fields_match_projected_rigid_motion():
+    rng = np.random.default_rng(1)
+    x, y = rng.uniform(0, 180, 200), rng.uniform(0, 120, 200)
+    depth = rng.uniform(1.0, 5.0, 200)
+    w, v = np.array([0.3, -0.5, 0.8]), np.array([0.4, 0.2, -0.6])
+    dt = 1e-6
+    gu, gv = _moved_points_flow(w, np.zeros(3), x, y, depth, dt)
+    u, vv = RotationField(CAM, x, y).flow(w)
+    np.testing.assert_allclose(u, gu, rtol=1e-4, atol=1e-3)
+    np.testing.assert_allclose(vv, gv, rtol=1e-4, atol=1e-3)
+    # rigid: a grid with one patch per point is awkward; use a constant-depth grid and exact depth
+    grid = PatchGrid((120, 180), 1000.0, "constant")
+    field = RigidField(CAM, x, y, grid)
+    gu, gv = _moved_points_flow(w, v, x, y, 2.5, dt)
+    u, vv = field.flow(w, v, np.full(grid.grid_shape, 1 / 2.5))
+    np.testing.assert_allclose(u, gu, rtol=1e-4, atol=1e-3)
+    np.testing.assert_allclose(vv, gv, rtol=1e-4, atol=1e-3)
+    # per-pixel depth through the dense field
+    h, wd = CAM.sensor_size
+    dense_depth = rng.uniform(1.0, 5.0, (h, wd))
+    dense = rigid_flow_dense(CAM, w, v, 1.0 / dense_depth)
+    yy, xx = np.mgrid[0:h, 0:wd]
+    gu, gv = _moved_points_flow(w, v, xx.ravel(), yy.ravel(), dense_depth.ravel(), dt)
+    np.testing.assert_allclose(dense[0].ravel(), gu, rtol=1e-4, atol=1e-3)
+    np.testing.assert_allclose(dense[1].ravel(), gv, rtol=1e-4, atol=1e-3)
+
+
+def _events(n=3000, seed=0):
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(5, 175, n)
+    y = rng.uniform(5, 115, n)
+    tau = np.sort(rng.random(n))
+    pol = rng.integers(0, 2, n).astype(np.int64)
+    return x, y, tau, pol
+
+
+def test_rotation_gradient_matches_finite_differences():
+    x, y, tau, pol = _events()
+    loss = TimestampLoss((120, 180), eps=0.05, normalize=False)
+    field = RotationField(CAM, x, y)
+    w0 = np.array([0.01, -0.02, 0.03])
+
+    def f(w):
+        u, v = field.flow(w)
+        return loss(x, y, tau, pol, u, v, grad=False)
+
+    u, v = field.flow(w0)
+    _, gu, gv = loss(x, y, tau, pol, u, v)
+    g = field.vjp(gu, gv)
+    h = 1e-7
+    fd = np.array([(f(w0 + h * e) - f(w0 - h * e)) / (2 * h) for e in np.eye(3)])
+    np.testing.assert_allclose(g, fd, rtol=2e-3, atol=1e-6 * np.abs(fd).max())
+
+
+def test_rigid_gradient_matches_finite_differences():
+    x, y, tau, pol = _events(seed=2)
+    loss = TimestampLoss((120, 180), eps=0.05, normalize=False)
+    grid = PatchGrid((120, 180), 60.0, "bilinear")
+    field = RigidField(CAM, x, y, grid)
+    rng = np.random.default_rng(3)
+    w0 = np.array([0.01, -0.02, 0.015])
+    v0 = np.array([0.02, 0.01, -0.03])
+    r0 = rng.uniform(0.5, 1.5, grid.grid_shape)
+    theta0 = np.concatenate([w0, v0, r0.ravel()])
+
+    def f(theta):
+        u, v = field.flow(theta[:3], theta[3:6], theta[6:])
+        return loss(x, y, tau, pol, u, v, grad=False)
+
+    u, v = field.flow(w0, v0, r0)
+    _, gu, gv = loss(x, y, tau, pol, u, v)
+    gw, gvel, grho = field.vjp(gu, gv)
+    g = np.concatenate([gw, gvel, grho.ravel()])
+    h = 1e-7
+    fd = np.array([(f(theta0 + h * e) - f(theta0 - h * e)) / (2 * h) for e in np.eye(theta0.size)])
+    np.testing.assert_allclose(g, fd, rtol=5e-3, atol=1e-5 * np.abs(fd).max())
+
+
+def test_rigid_inverse_depth_is_bilinear_between_patch_centres_and_bad_input():
+    grid = PatchGrid((120, 180), 60.0, "bilinear")  # centres at x = 29.5, 89.5, 149.5; y = 29.5, 89.5
+    rho = np.array([[1.0, 2.0, 3.0], [5.0, 6.0, 7.0]])
+    field = RigidField(CAM, [59.5, 29.5, 0.0], [29.5, 59.5, 0.0], grid)
+    np.testing.assert_allclose(field.point_inverse_depth(rho), [1.5, 3.0, 1.0])
+    with pytest.raises(ValueError, match="rho must have 6"):
+        field.point_inverse_depth(np.ones(5))
+    with pytest.raises(ValueError, match="w must be 3"):
+        RotationField(CAM, [1.0], [1.0]).flow([1.0, 2.0])

@@ -1,0 +1,81 @@
+"""``cmax solve --method rotation|egomotion|stereo-egomotion``: end to end with ``cmax evaluate``, bad input."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from cmax.result_file import read_result
+from eval.calibration import MVSEC_INDOOR_FLYING_STEREO, write_camchain
+from eval.simulator import simulate
+from scripts.cli import main
+
+
+def cli(capsys, *argv):
+    rc = main([str(a) for a in argv])
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+@pytest.fixture(scope="module")
+def sim(tmp_path_factory):
+    """A 0.3 s simulated rotation sequence at half MVSEC resolution (130 x 173)."""
+    out = tmp_path_factory.mktemp("sim")
+    return simulate("rotation", out, duration_s=0.3, seed=0, progress=False, camera_scale=0.5)
+
+
+def test_rotation_solve_and_evaluate(sim, tmp_path, capsys):
+    pred = tmp_path / "rot.h5"
+    rc, stdout, err = cli(capsys, "solve", sim["data"], "--out", pred, "--method", "rotation", "--calib",
+                          sim["calib_dir"], "--no-progress", "--frame-step", 2)
+    assert rc == 0, err
+    assert "cmax solve:" in stdout
+    res = read_result(pred, load_flow=False)
+    assert res.attrs["method"] == "rotation"
+    assert res.extras["angular_velocity_rad_per_s"].shape == (len(res), 3)
+    rc, stdout, err = cli(capsys, "evaluate", "--data", sim["data"], "--gt", sim["gt"], "--pred", pred, "--dt", 1,
+                          "--out", tmp_path / "ev", "--no-progress", "--all-windows", "--figures", 0)
+    assert rc == 0, err
+    m = json.loads((tmp_path / "ev" / "metrics.json").read_text())
+    assert m["rotation"]["n_windows"] == len(res)
+    assert m["rotation"]["arre_rad"] < 0.005
+
+
+def test_egomotion_and_stereo_write_velocities_and_depth(sim, tmp_path, capsys):
+    pred = tmp_path / "ego.h5"
+    rc, _, err = cli(capsys, "solve", sim["data"], "--out", pred, "--method", "egomotion", "--calib",
+                     sim["camchain"], "--no-progress", "--frame-step", 6)
+    assert rc == 0, err
+    res = read_result(pred, load_flow=False)
+    ok = np.array(res.status) == "ok"
+    assert ok.any()
+    np.testing.assert_allclose(np.linalg.norm(res.extras["linear_velocity"][ok], axis=1), 1.0)
+    assert "relative_inverse_depth" in res.extras and "inverse_depth" not in res.extras
+    pred = tmp_path / "stereo.h5"
+    rc, _, err = cli(capsys, "solve", sim["data"], "--out", pred, "--method", "stereo-egomotion", "--calib",
+                     sim["calib_dir"], "--no-progress", "--frame-step", 6, "--flicker-filter")
+    assert rc == 0, err
+    res = read_result(pred, load_flow=False)
+    assert res.attrs["linear_velocity_unit"] == "m/s" and res.attrs["flicker_filter"] == "detected"
+    assert res.extras["inverse_depth"].shape[1:] == (130, 173)
+
+
+def test_bad_input(sim, tmp_path, capsys):
+    out = tmp_path / "x.h5"
+    rc, _, err = cli(capsys, "solve", sim["data"], "--out", out, "--method", "rotation", "--no-progress")
+    assert rc == 2 and "needs --calib" in err
+    wrong = write_camchain(tmp_path / "mvsec" / "camchain-mvsec.yaml", MVSEC_INDOOR_FLYING_STEREO)
+    rc, _, err = cli(capsys, "solve", sim["data"], "--out", out, "--method", "egomotion", "--calib", wrong,
+                     "--no-progress")
+    assert rc == 2 and "wrong calibration" in err and "260x346" in err
+    rc, _, err = cli(capsys, "solve", sim["data"], "--out", out, "--calib", sim["calib_dir"], "--no-progress")
+    assert rc == 2 and "--calib applies to the egomotion methods" in err
+    rc, _, err = cli(capsys, "solve", sim["data"], "--out", out, "--method", "rotation", "--calib",
+                     tmp_path / "nowhere", "--no-progress")
+    assert rc == 2 and "no such file or folder" in err
+    rc, _, err = cli(capsys, "solve", sim["data"], "--out", out, "--method", "rotation", "--calib",
+                     sim["calib_dir"], "--flicker-hz", 120, "--no-progress")
+    assert rc == 2 and "--flicker-hz needs --flicker-filter" in err
+    assert not out.exists()
