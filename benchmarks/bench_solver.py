@@ -67,7 +67,7 @@ def loss_eval_cost(config: PatchFlowConfig, events: Events, t0_s: float, t1_s: f
     m = int(getattr(config, "canvas_margin_px", 0))
     n = len(events)
     rng = np.random.default_rng(int(getattr(config, "dither_seed", 0)))
-    dither = float(getattr(config, "dither", 0.0))
+    dither = float(np.atleast_1d(getattr(config, "dither", 0.0))[-1])  # the full-resolution level's
     x = events.x.astype(np.float64) + (rng.random(n) - 0.5) * dither + m
     y = events.y.astype(np.float64) + (rng.random(n) - 0.5) * dither + m
     duration = t1_s - t0_s
