@@ -106,7 +106,7 @@ class SimConfig:
     hot_pixel_rate_hz: float = 50.0
     time_resolution_s: float = 1e-6
     max_px_per_step: float = 0.5
-    motion_percentile: float = 99.0
+    motion_percentile: float = 97.0
     max_log_per_step: float | None = None
     chunk_s: float = 0.005
     max_steps_per_chunk: int = 64
