@@ -26,6 +26,7 @@ import torch
 
 from cmax.loss_kernels import TimestampLoss, polarity_channel
 from cmax.synthetic import make_window
+from learned.torch_loss import timestamp_loss_torch
 
 __all__ = ["check_equal", "main", "real_input", "synthetic_input", "torch_timestamp_loss"]
 
@@ -37,39 +38,10 @@ EPS = 1e-9
 
 def torch_timestamp_loss(x, y, tau, pol, u, v, shape, tau_refs=TAU_REFS, eps: float = EPS,
                          normalize: bool = True):
-    """The timestamp loss with torch ops (all (N,) float64 tensors; ``pol`` int64 0/1); autograd gives
-    the gradient. The same definition as ``cmax.loss_kernels`` (weight outside the image dropped; the
-    normaliser, the number of (pixel, polarity) cells with weight, is held constant)."""
-    h, w = shape
-    hw = h * w
-    total = x.new_zeros(())
-    for tr in tau_refs:
-        dt = tr - tau
-        xw = x + dt * u
-        yw = y + dt * v
-        x0 = torch.floor(xw)
-        y0 = torch.floor(yw)
-        fx = xw - x0  # d fx / d xw = 1: the one-sided derivative of floor, as the kernel
-        fy = yw - y0
-        x0 = x0.long()
-        y0 = y0.long()
-        s1 = x.new_zeros(2 * hw)
-        st = x.new_zeros(2 * hw)
-        for dx in (0, 1):
-            for dy in (0, 1):
-                xx = x0 + dx
-                yy = y0 + dy
-                inside = (xx >= 0) & (xx < w) & (yy >= 0) & (yy < h)
-                wgt = (fx if dx else 1.0 - fx) * (fy if dy else 1.0 - fy) * inside
-                idx = torch.where(inside, pol * hw + yy * w + xx, torch.zeros_like(xx))
-                s1 = s1.scatter_add(0, idx, wgt)
-                st = st.scatter_add(0, idx, wgt * tau)
-        t_img = st / (s1 + eps)
-        lr = (t_img * t_img).sum()
-        if normalize:
-            lr = lr / torch.clamp((s1.detach() > 0).sum(), min=1).to(x.dtype)
-        total = total + lr
-    return total
+    """The same loss in plain torch, autograd giving the gradient: the project's torch-native twin
+    (:func:`learned.torch_loss.timestamp_loss_torch`, held equal to the kernel by its tests)."""
+    return timestamp_loss_torch(x, y, tau, pol, u, v, shape[0], shape[1], tau_refs=tau_refs, eps=eps,
+                                normalize=normalize, validate=False)
 
 
 def real_input(seed: int = 0):
