@@ -88,6 +88,10 @@ class PatchFlowConfig:
         global flow (``search_steps`` < 2 disables the search).
     search_max_events: events scored by the search (deterministic stride subsample of the level's).
     search_scale: the search scores on an image at most this scale of full resolution.
+    search_refine_rounds: after the grid, rounds moving each patch's best flow by +-half the grid
+        spacing (halving each round) where that scores better: a coarser grid (``search_steps=5``)
+        with one round costs 34 scorings instead of 81 (about 20 ms less per solve, slightly less
+        accurate on the multi-motion scenes).
     search_levels: further levels (indices into the levels; 1 is the first patch grid, always
         searched) whose patches may switch to a searched flow: small objects show only on finer grids.
     propagation_rounds: on every finer grid, rounds in which a patch may take a neighbour's flow
@@ -116,6 +120,7 @@ class PatchFlowConfig:
     search_max_events: int = 8000
     search_scale: float = 0.5
     search_min_events: int = 100
+    search_refine_rounds: int = 0
     search_min_gain: float = 0.02
     search_levels: tuple[int, ...] = (2,)
     propagation_rounds: int = 2
@@ -335,35 +340,54 @@ class PatchFlowSolver:
                      (level.y[sel] + 0.5) * ratio - 0.5, level.tau[sel], level.pol[sel], sampler)
         return sub, self._owner(level)[sel]
 
-    def _search(self, level: _Level, counter, flows: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Per-patch scores (:meth:`_patch_scores`) of constant flows: a grid of ``search_steps`` x
-        ``search_steps`` flows within +-``search_range_px`` unless ``flows`` (K, 2) are given.
-        Returns the flows (K, 2) and the scores (K, num_patches) (lower is better).
+    def _search(self, level: _Level, counter) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per patch of ``level``, the best constant flow and its score (:meth:`_patch_scores`).
+
+        A grid of ``search_steps`` x ``search_steps`` flows within +-``search_range_px`` is scored
+        first; then ``search_refine_rounds`` rounds move each patch's best by +-half the spacing
+        (halving each round) where that scores better.
+        Returns the global best grid flow (2,) (the grid flow best over the whole image), and per
+        patch the best flow (P, 2) and its score (P,).
         """
         c = self.config
-        if flows is None:
-            offsets = np.linspace(-c.search_range_px, c.search_range_px, c.search_steps)
-            flows = np.array([(du, dv) for dv in offsets for du in offsets])
-        sub, owner = self._scoring_level(level, self.config.search_max_events)
+        offsets = np.linspace(-c.search_range_px, c.search_range_px, c.search_steps)
+        flows = np.array([(du, dv) for dv in offsets for du in offsets])
+        sub, owner = self._scoring_level(level, c.search_max_events)
         ones = np.ones(sub.x.shape[0])
         scores = self._patch_scores(sub, flows[:, :1] * ones, flows[:, 1:] * ones, owner)
         counter[0] += flows.shape[0]
-        return flows, scores
+        glob = flows[np.argmin(scores.sum(axis=1))]
+        best_k = np.argmin(scores, axis=0)
+        best, best_score = flows[best_k].copy(), scores[best_k, np.arange(scores.shape[1])]
+        step = (offsets[1] - offsets[0]) / 2.0 if c.search_steps > 1 else 0.0
+        for _ in range(c.search_refine_rounds):
+            shifts = [(i * step, j * step) for j in (-1, 0, 1) for i in (-1, 0, 1) if (i, j) != (0, 0)]
+            fields = [best + np.array(d) for d in shifts]  # (P, 2) each: a different flow per patch
+            u = np.stack([f[owner, 0] for f in fields])
+            v = np.stack([f[owner, 1] for f in fields])
+            sc = self._patch_scores(sub, u, v, owner)
+            counter[0] += len(fields)
+            k = np.argmin(sc, axis=0)
+            better = sc[k, np.arange(sc.shape[1])] < best_score
+            idx = np.flatnonzero(better)
+            best[idx] = np.array(shifts)[k[idx]] + best[idx]
+            best_score[idx] = sc[k[idx], idx]
+            step /= 2.0
+        return glob, best, best_score
 
-    def _switch(self, level: _Level, params: np.ndarray, flows: np.ndarray, scores: np.ndarray,
+    def _switch(self, level: _Level, params: np.ndarray, best: np.ndarray, best_score: np.ndarray,
                 counter) -> np.ndarray:
-        """Per patch with at least ``search_min_events`` events, take the best searched flow where it
+        """Per patch with at least ``search_min_events`` events, take its searched flow where it
         scores ``search_min_gain`` (relative) better than the patch's current flow."""
         c = self.config
         gh, gw = level.grid.grid_shape
         enough = np.bincount(self._owner(level), minlength=gh * gw) >= c.search_min_events
-        sub, owner = self._scoring_level(level, self.config.search_max_events)
+        sub, owner = self._scoring_level(level, c.search_max_events)
         current = self._patch_scores(sub, *sub.sampler.flow(params), owner)[0]
         counter[0] += 1
-        best = np.argmin(scores, axis=0)
-        switch = enough & (scores[best, np.arange(gh * gw)] < current * (1.0 - c.search_min_gain))
+        switch = enough & (best_score < current * (1.0 - c.search_min_gain))
         out = params.reshape(2, gh * gw).copy()
-        out[:, switch] = flows[best[switch]].T
+        out[:, switch] = best[switch].T
         return out.reshape(params.shape)
 
     def _start(self, levels: list[_Level], counter) -> tuple[np.ndarray, int]:
@@ -378,11 +402,11 @@ class PatchFlowSolver:
         if c.search_steps < 2:
             glob, _, it = self._minimize(levels[0], np.zeros(2), counter)
             return first.grid.resample_from(levels[0].grid, glob), it
-        flows, scores = self._search(first, counter)
-        glob, _, it = self._minimize(levels[0], flows[np.argmin(scores.sum(axis=1))], counter)
+        start, best, best_score = self._search(first, counter)
+        glob, _, it = self._minimize(levels[0], start, counter)
         params = first.grid.resample_from(levels[0].grid, glob)
         if len(levels) > 1:
-            params = self._switch(first, params, flows, scores, counter)
+            params = self._switch(first, params, best, best_score, counter)
         return params, it
 
     def solve(self, events: Events, t0_s: float, t1_s: float) -> FlowResult:
@@ -444,7 +468,7 @@ class PatchFlowSolver:
             if k > 1:
                 params = level.grid.resample_from(levels[k - 1].grid, params)
                 if k in c.search_levels and c.search_steps >= 2:
-                    params = self._switch(level, params, *self._search(level, counter), counter)
+                    params = self._switch(level, params, *self._search(level, counter)[1:], counter)
                 if c.propagation_rounds > 0:
                     params = self._propagate(level, params, counter)
             params, _, it = self._minimize(level, params, counter)

@@ -49,6 +49,13 @@ def test_translation_from_zero_start_on_integer_coordinates(solver, windows):
     assert result.loss_after < 0.7 * result.loss_before
 
 
+def test_coarse_search_with_refinement(windows):
+    win = windows["piecewise"]
+    config = PatchFlowConfig(search_steps=5, search_refine_rounds=1)
+    result = PatchFlowSolver(SHAPE, config).solve(win.events, win.t0_s, win.t1_s)
+    assert relative_aee(result, win) <= 0.09  # measured 5.7 % (default search: 5.1 %)
+
+
 def test_zero_motion_gives_zero_flow(solver, windows):
     win = windows["static"]
     result = solver.solve(win.events, win.t0_s, win.t1_s)
