@@ -26,3 +26,10 @@ __all__ = [
     "timestamp_loss_op",
     "timestamp_loss_torch",
 ]
+
+# the flow network and its training loss (learned.dataset is imported on its own: it reads files through eval.mvsec)
+from .losses import charbonnier_smoothness_torch, flow_loss, sample_flow_at_events, upsample_flow  # noqa: E402
+from .network import WIDTHS, FlowNet, count_parameters  # noqa: E402
+
+__all__ += ["WIDTHS", "FlowNet", "charbonnier_smoothness_torch", "count_parameters", "flow_loss",
+            "sample_flow_at_events", "upsample_flow"]

@@ -1,0 +1,220 @@
+"""Training / evaluation samples of N consecutive events from MVSEC-format HDF5 files (real MVSEC or
+the simulator's), with the event volume built on the fly.
+
+Sample indexing: file f with ``n_f`` events holds ``K_f = n_f // N`` samples; sample ``i`` of the
+dataset is sample ``k`` of the file it falls in (files in the order given), the events
+``start .. start + N`` with ``start = k N`` (``random_start=False``, the default) or
+``start = k N + j``, ``j`` drawn in ``[0, n_f - K_f N]`` (``random_start=True``). All draws of sample
+``i`` come from ``numpy.random.default_rng([seed, epoch, i])``: deterministic per sample, seed and
+epoch (:meth:`EventWindowDataset.set_epoch`), whatever the worker or the order of access.
+
+Crop: a (h, w) window of the sensor, central by default (evaluation), random per sample with
+``random_crop=True`` (training). The events inside it (``x0 <= x <= x0 + w - 1``, same for y) are
+kept and shifted by the window's origin; the volume (:func:`learned.volume.event_volume`, B bins
+spanning ``[t0, t1]`` = the times of the first and last of the N events) is built on the cropped
+events, so ``tau = (t - t0) / (t1 - t0)`` of the kept events matches the volume's bins.
+
+A sample (dict): ``volume`` (B, h, w) float32; ``x``, ``y`` (n,) float32 crop coordinates; ``tau``
+(n,) float32; ``pol`` (n,) int64 channel (0 positive, 1 negative: the loss op's convention); ``p``
+(n,) int8 polarity +-1; ``t0_s``, ``t1_s`` float (absolute seconds); ``crop_origin`` (x0, y0) int64;
+``file_index``, ``start`` ints. :func:`collate_event_windows` concatenates the events of a batch and
+adds ``offsets`` (B + 1,), the layout the loss op expects.
+
+DataLoader workers: the files are opened lazily in each process (a reader opened in a parent is not
+reused after a fork), and the package sets numba's ``workqueue`` threading layer
+(``cmax._numba_setup``), so forked workers survive numba's parallel kernels.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from eval.mvsec import MvsecData
+
+from .ops import offsets_from_sizes
+from .volume import event_volume
+
+__all__ = ["EventWindowDataset", "collate_event_windows"]
+
+
+class EventWindowDataset(Dataset):
+    """Samples of ``num_events`` consecutive events over MVSEC-format files (see the module docstring).
+
+    Args:
+        files: one path or a sequence of ``<sequence>_data.hdf5`` paths.
+        num_events: N per sample (the paper: 30000 training, 15000 indoor evaluation).
+        crop: (h, w) of the crop window (256 x 256 in the paper); must fit in every file's sensor.
+        num_bins: B of the volume. seed: non-negative integer for every draw.
+        camera: "left" or "right". random_crop: a random crop per sample instead of the central one.
+        random_start: a random start offset per sample within each file's slack.
+
+    Raises:
+        FileNotFoundError: a file does not exist.
+        ValueError: a file with fewer than ``num_events`` events; a crop larger than a sensor; bad
+            arguments. (eval.mvsec.MvsecFormatError, a ValueError, for a file that is not MVSEC-format.)
+    """
+
+    def __init__(self, files: str | os.PathLike | Sequence[str | os.PathLike], num_events: int = 30000,
+                 crop: tuple[int, int] = (256, 256), num_bins: int = 9, seed: int = 0, camera: str = "left",
+                 random_crop: bool = False, random_start: bool = False) -> None:
+        if isinstance(files, (str, os.PathLike)):
+            files = [files]
+        self.files = [Path(f) for f in files]
+        if not self.files:
+            raise ValueError("EventWindowDataset needs at least one file")
+        if int(num_events) < 2:
+            raise ValueError(f"num_events must be >= 2, got {num_events}")
+        if len(crop) != 2 or int(crop[0]) < 1 or int(crop[1]) < 1:
+            raise ValueError(f"crop must be (height, width) with positive sizes, got {crop}")
+        if int(num_bins) < 2:
+            raise ValueError(f"num_bins must be >= 2, got {num_bins}")
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+        self.num_events = int(num_events)
+        self.crop = (int(crop[0]), int(crop[1]))
+        self.num_bins = int(num_bins)
+        self.seed = int(seed)
+        self.camera = camera
+        self.random_crop = bool(random_crop)
+        self.random_start = bool(random_start)
+        self.epoch = 0
+        sizes, counts, slack = [], [], []
+        for path in self.files:
+            if not path.exists():
+                raise FileNotFoundError(f"EventWindowDataset: {path}: no such file")
+            data = MvsecData(path, camera)
+            try:
+                n = data.num_events
+                size = data.sensor_size
+            finally:
+                data.close()
+            if n < self.num_events:
+                raise ValueError(f"EventWindowDataset: {path} ({camera}) has {n} events, fewer than one sample "
+                                 f"of num_events={self.num_events}")
+            if self.crop[0] > size[0] or self.crop[1] > size[1]:
+                raise ValueError(f"EventWindowDataset: crop {self.crop[0]} x {self.crop[1]} (H x W) is larger than "
+                                 f"the sensor of {path}, {size[0]} x {size[1]}")
+            k = n // self.num_events
+            sizes.append(size)
+            counts.append(k)
+            slack.append(n - k * self.num_events)
+        self.sensor_sizes = sizes
+        self._counts = np.asarray(counts, dtype=np.int64)
+        self._slack = np.asarray(slack, dtype=np.int64)
+        self._cum = np.concatenate([[0], np.cumsum(self._counts)])
+        self._readers: dict[int, MvsecData] = {}
+        self._pid = None
+
+    def __len__(self) -> int:
+        return int(self._cum[-1])
+
+    def set_epoch(self, epoch: int) -> None:
+        """Use ``epoch`` in the per-sample draws (random crops / starts change per epoch)."""
+        self.epoch = int(epoch)
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_readers"] = {}
+        state["_pid"] = None
+        return state
+
+    def _reader(self, f: int) -> MvsecData:
+        pid = os.getpid()
+        if self._pid != pid:  # a fresh process (forked worker): never reuse the parent's open files
+            self._readers = {}
+            self._pid = pid
+        r = self._readers.get(f)
+        if r is None:
+            r = self._readers[f] = MvsecData(self.files[f], self.camera)
+        return r
+
+    def locate(self, index: int) -> tuple[int, int, tuple[int, int]]:
+        """(file index, first event index, crop origin (x0, y0)) of sample ``index``."""
+        n = len(self)
+        i = int(index)
+        if i < 0:
+            i += n
+        if not 0 <= i < n:
+            raise IndexError(f"sample index {index} out of range for {n} samples")
+        f = int(np.searchsorted(self._cum, i, side="right") - 1)
+        k = i - int(self._cum[f])
+        rng = np.random.default_rng([self.seed, self.epoch, i])
+        start = k * self.num_events
+        if self.random_start and self._slack[f] > 0:
+            start += int(rng.integers(0, int(self._slack[f]) + 1))
+        big_h, big_w = self.sensor_sizes[f]
+        ch, cw = self.crop
+        if self.random_crop:
+            y0 = int(rng.integers(0, big_h - ch + 1))
+            x0 = int(rng.integers(0, big_w - cw + 1))
+        else:
+            y0, x0 = (big_h - ch) // 2, (big_w - cw) // 2
+        return f, start, (x0, y0)
+
+    def __getitem__(self, index: int) -> dict:
+        f, start, (x0, y0) = self.locate(index)
+        ev = self._reader(f).events(start, start + self.num_events)
+        t0, t1 = float(ev.t[0]), float(ev.t[-1])
+        if not t1 > t0:
+            raise ValueError(f"EventWindowDataset: {self.files[f]} events [{start}, {start + self.num_events}) "
+                             f"span zero time ({t0} s); use more events per sample")
+        ch, cw = self.crop
+        xs = ev.x.astype(np.float32) - np.float32(x0)
+        ys = ev.y.astype(np.float32) - np.float32(y0)
+        keep = (xs >= 0) & (xs <= cw - 1) & (ys >= 0) & (ys <= ch - 1)
+        xs, ys = xs[keep], ys[keep]
+        t = ev.t[keep]
+        p = ev.p[keep]
+        x_t, y_t = torch.from_numpy(xs), torch.from_numpy(ys)
+        t_t, p_t = torch.from_numpy(t.copy()), torch.from_numpy(p.copy())
+        volume = event_volume(x_t, y_t, t_t, p_t, self.num_bins, ch, cw, t0_s=t0, t1_s=t1)
+        tau = ((t - t0) / (t1 - t0)).astype(np.float32)
+        return {
+            "volume": volume,
+            "x": x_t,
+            "y": y_t,
+            "tau": torch.from_numpy(tau),
+            "pol": torch.from_numpy((p <= 0).astype(np.int64)),
+            "p": p_t,
+            "t0_s": t0,
+            "t1_s": t1,
+            "crop_origin": torch.tensor([x0, y0], dtype=torch.int64),
+            "file_index": f,
+            "start": start,
+        }
+
+    def __repr__(self) -> str:
+        return (f"EventWindowDataset({len(self.files)} files, {len(self)} samples, num_events={self.num_events}, "
+                f"crop={self.crop}, num_bins={self.num_bins}, random_crop={self.random_crop}, "
+                f"random_start={self.random_start}, seed={self.seed})")
+
+
+_EVENT_KEYS = ("x", "y", "tau", "pol", "p")
+
+
+def collate_event_windows(samples: Sequence[dict]) -> dict:
+    """Batch of samples of :class:`EventWindowDataset`: ``volume`` (B, num_bins, h, w) stacked; ``x``,
+    ``y``, ``tau``, ``pol``, ``p`` concatenated (N,) with ``offsets`` (B + 1,) int64 (sample b owns
+    events ``offsets[b]:offsets[b + 1]``); ``t0_s``, ``t1_s`` (B,) float64; ``crop_origin`` (B, 2);
+    ``file_index``, ``start`` (B,) int64."""
+    if len(samples) == 0:
+        raise ValueError("collate_event_windows needs at least one sample")
+    shapes = {tuple(s["volume"].shape) for s in samples}
+    if len(shapes) != 1:
+        raise ValueError(f"collate_event_windows: volumes of different shapes {sorted(shapes)}")
+    out = {"volume": torch.stack([s["volume"] for s in samples])}
+    for key in _EVENT_KEYS:
+        out[key] = torch.cat([s[key] for s in samples])
+    out["offsets"] = offsets_from_sizes([s["x"].shape[0] for s in samples])
+    out["t0_s"] = torch.tensor([s["t0_s"] for s in samples], dtype=torch.float64)
+    out["t1_s"] = torch.tensor([s["t1_s"] for s in samples], dtype=torch.float64)
+    out["crop_origin"] = torch.stack([s["crop_origin"] for s in samples])
+    out["file_index"] = torch.tensor([s["file_index"] for s in samples], dtype=torch.int64)
+    out["start"] = torch.tensor([s["start"] for s in samples], dtype=torch.int64)
+    return out

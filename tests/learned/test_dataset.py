@@ -1,0 +1,128 @@
+"""learned.dataset: sampling, cropping, volume, collate, DataLoader workers after numba, bad input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from torch.utils.data import DataLoader
+
+from cmax.volume import event_volume as cmax_volume
+from eval.mvsec import MvsecData, write_mvsec_data
+from eval.simulator import simulate
+from learned.dataset import EventWindowDataset, collate_event_windows
+from learned.losses import flow_loss
+from learned.network import FlowNet
+from learned.volume import event_volume
+
+N = 2000
+CROP = (64, 96)
+
+
+@pytest.fixture(scope="module")
+def sim_file(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim")
+    paths = simulate("rotation", out, duration_s=0.1, seed=0, progress=False, camera_scale=0.5)
+    return paths["data"]
+
+
+def test_samples_and_central_crop(sim_file):
+    data = MvsecData(sim_file)
+    big_h, big_w = data.sensor_size
+    ds = EventWindowDataset(sim_file, num_events=N, crop=CROP, num_bins=5, seed=0)
+    assert len(ds) == data.num_events // N
+    i = 2
+    f, start, (x0, y0) = ds.locate(i)
+    assert (f, start) == (0, i * N)
+    assert (x0, y0) == ((big_w - CROP[1]) // 2, (big_h - CROP[0]) // 2)
+    s = ds[i]
+    ev = data.events(start, start + N)
+    keep = (ev.x >= x0) & (ev.x <= x0 + CROP[1] - 1) & (ev.y >= y0) & (ev.y <= y0 + CROP[0] - 1)
+    np.testing.assert_array_equal(s["x"].numpy(), ev.x[keep] - x0)
+    np.testing.assert_array_equal(s["y"].numpy(), ev.y[keep] - y0)
+    np.testing.assert_array_equal(s["pol"].numpy(), (ev.p[keep] <= 0).astype(np.int64))
+    assert s["t0_s"] == ev.t[0] and s["t1_s"] == ev.t[-1]
+    np.testing.assert_allclose(s["tau"].numpy(), (ev.t[keep] - ev.t[0]) / (ev.t[-1] - ev.t[0]), atol=1e-7)
+    assert s["volume"].shape == (5, *CROP) and s["volume"].dtype == torch.float32
+    want = event_volume(s["x"], s["y"], torch.tensor(ev.t[keep]), s["p"], 5, *CROP, t0_s=ev.t[0], t1_s=ev.t[-1])
+    torch.testing.assert_close(s["volume"], want)
+    assert 0 < s["x"].shape[0] < N
+
+
+def test_random_crop_and_start_are_seeded(sim_file):
+    kw = dict(num_events=N, crop=CROP, num_bins=3, random_crop=True, random_start=True)
+    a = EventWindowDataset(sim_file, seed=1, **kw)
+    b = EventWindowDataset(sim_file, seed=1, **kw)
+    c = EventWindowDataset(sim_file, seed=2, **kw)
+    la = [a.locate(i) for i in range(len(a))]
+    assert la == [b.locate(i) for i in reversed(range(len(b)))][::-1]  # order of access plays no part
+    assert la != [c.locate(i) for i in range(len(c))]
+    big_h, big_w = a.sensor_sizes[0]
+    for _, start, (x0, y0) in la:
+        assert 0 <= x0 <= big_w - CROP[1] and 0 <= y0 <= big_h - CROP[0]
+        assert start + N <= MvsecData(sim_file).num_events
+    a.set_epoch(1)
+    assert [a.locate(i) for i in range(len(a))] != la
+    torch.testing.assert_close(b[1]["volume"], b[1]["volume"])
+
+
+def test_collate_and_loss(sim_file):
+    ds = EventWindowDataset(sim_file, num_events=N, crop=(32, 48), num_bins=3, seed=0)
+    batch = collate_event_windows([ds[0], ds[1], ds[3]])
+    sizes = [ds[i]["x"].shape[0] for i in (0, 1, 3)]
+    assert batch["offsets"].tolist() == [0, sizes[0], sizes[0] + sizes[1], sum(sizes)]
+    assert batch["volume"].shape == (3, 3, 32, 48)
+    assert batch["x"].shape == (sum(sizes),) and batch["t0_s"].dtype == torch.float64
+    flows = [torch.zeros(3, 2, 32 // s, 48 // s) for s in (2, 1)]
+    out = flow_loss(flows, batch)
+    assert torch.isfinite(out["loss"])
+    # one training step of a tiny network on the batch: finite loss, a gradient on every weight
+    net = FlowNet(3, base_channels=4, seed=0)
+    loss = flow_loss(net(batch["volume"]), batch)["loss"]
+    loss.backward()
+    assert torch.isfinite(loss)
+    assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in net.parameters())
+
+
+class _NumbaInWorker:
+    """Collate that runs a parallel numba kernel in the worker process before collating."""
+
+    def __init__(self, events):
+        self.events = events
+
+    def __call__(self, samples):
+        cmax_volume(self.events, 3, num_threads=2)
+        return collate_event_windows(samples)
+
+
+def test_dataloader_workers_survive_numba(sim_file):
+    ds = EventWindowDataset(sim_file, num_events=N, crop=CROP, num_bins=3, seed=0)
+    events = MvsecData(sim_file).events(0, N)
+    cmax_volume(events, 3, num_threads=2)  # numba's parallel layer started in the parent first
+    _ = ds[0]  # and the parent has its own reader open before the fork
+    loader = DataLoader(ds, batch_size=2, num_workers=2, collate_fn=_NumbaInWorker(events))
+    batches = list(loader)
+    assert sum(b["volume"].shape[0] for b in batches) == len(ds)
+    direct = collate_event_windows([ds[0], ds[1]])
+    torch.testing.assert_close(batches[0]["volume"], direct["volume"])
+    torch.testing.assert_close(batches[0]["offsets"], direct["offsets"])
+
+
+def test_bad_input(sim_file, tmp_path):
+    with pytest.raises(FileNotFoundError, match="no such file"):
+        EventWindowDataset(tmp_path / "missing_data.hdf5", num_events=N, crop=CROP)
+    n = MvsecData(sim_file).num_events
+    with pytest.raises(ValueError, match="fewer than one sample"):
+        EventWindowDataset(sim_file, num_events=n + 1, crop=CROP)
+    with pytest.raises(ValueError, match="larger than the sensor"):
+        EventWindowDataset(sim_file, num_events=N, crop=(256, 256))
+    ds = EventWindowDataset(sim_file, num_events=N, crop=CROP)
+    with pytest.raises(IndexError, match="out of range"):
+        ds[len(ds)]
+    # a window whose events all share one time stamp
+    ev = np.zeros((10, 4))
+    ev[:, 0], ev[:, 1], ev[:, 2], ev[:, 3] = np.arange(10), 1, 5.0, 1
+    path = write_mvsec_data(tmp_path / "flat_data.hdf5", {"left": {"events": ev, "sensor_size": (4, 16)}})
+    flat = EventWindowDataset(path, num_events=5, crop=(4, 16))
+    with pytest.raises(ValueError, match="zero time"):
+        flat[0]

@@ -1,0 +1,149 @@
+"""learned.losses: smoothness vs cmax.smoothness, event sampling by hand, gradcheck, true flow < zero flow."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from cmax.smoothness import charbonnier_smoothness
+from cmax.synthetic import make_window
+from learned.losses import charbonnier_smoothness_torch, flow_loss, sample_flow_at_events, upsample_flow
+from learned.torch_loss import timestamp_loss
+
+
+@pytest.mark.parametrize("shape", [(2, 5, 7), (2, 1, 4), (3, 6, 1)])
+@pytest.mark.parametrize("eps", [1e-3, 0.5])
+def test_smoothness_equals_cmax(shape, eps):
+    rng = np.random.default_rng(0)
+    f = rng.normal(size=shape)
+    want, want_grad = charbonnier_smoothness(f, eps=eps)
+    ft = torch.tensor(f, requires_grad=True)
+    got = charbonnier_smoothness_torch(ft, eps=eps)
+    got.backward()
+    assert got.item() == pytest.approx(want, rel=1e-12)
+    np.testing.assert_allclose(ft.grad.numpy(), want_grad, rtol=1e-10, atol=1e-12)
+    c, h, w = shape
+    terms = 2 * c * (h * (w - 1) + (h - 1) * w)
+    mean = charbonnier_smoothness_torch(torch.tensor(f), eps=eps, normalize=True)
+    assert mean.item() == pytest.approx(want / terms, rel=1e-12)
+
+
+def test_smoothness_batched():
+    f = torch.randn(3, 2, 4, 5, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    got = charbonnier_smoothness_torch(f)
+    assert got.shape == (3,)
+    for b in range(3):
+        assert got[b].item() == pytest.approx(charbonnier_smoothness(f[b].numpy())[0], rel=1e-12)
+
+
+def test_sampling_hand_case():
+    # sample 0: a 2 x 3 field (H = 2, W = 3); sample 1: another; pixel centres at integer coordinates
+    flow = torch.zeros(2, 2, 2, 3, dtype=torch.float64)
+    flow[0, 0] = torch.tensor([[1.0, 2.0, 4.0], [8.0, 16.0, 32.0]])
+    flow[0, 1] = -flow[0, 0]
+    flow[1, 0] = torch.tensor([[0.0, 10.0, 20.0], [30.0, 40.0, 50.0]])
+    x = torch.tensor([0.25, 2.0, 1.0, 0.5, 2.0])
+    y = torch.tensor([0.5, 1.0, 0.0, 1.0, 0.0])
+    offsets = torch.tensor([0, 3, 5])
+    got = sample_flow_at_events(flow, x, y, offsets)
+    # (0.25, 0.5) in sample 0: 0.75*0.5*1 + 0.25*0.5*2 + 0.75*0.5*8 + 0.25*0.5*16
+    e0 = 0.75 * 0.5 * 1 + 0.25 * 0.5 * 2 + 0.75 * 0.5 * 8 + 0.25 * 0.5 * 16
+    want_u = torch.tensor([e0, 32.0, 2.0, 0.5 * 30 + 0.5 * 40, 20.0], dtype=torch.float64)
+    torch.testing.assert_close(got[:, 0], want_u)
+    torch.testing.assert_close(got[:3, 1], -want_u[:3])
+    torch.testing.assert_close(got[3:, 1], torch.zeros(2, dtype=torch.float64))
+    # outside the image: the border value
+    out = sample_flow_at_events(flow[:1], torch.tensor([-3.0, 7.0]), torch.tensor([0.0, 1.0]), [0, 2])
+    torch.testing.assert_close(out[:, 0], torch.tensor([1.0, 32.0], dtype=torch.float64))
+
+
+def test_sampling_bad_offsets():
+    flow = torch.zeros(2, 2, 4, 4)
+    with pytest.raises(ValueError, match="offsets"):
+        sample_flow_at_events(flow, torch.zeros(3), torch.zeros(3), [0, 3])
+
+
+def test_upsample_scales_values():
+    flow = torch.zeros(1, 2, 4, 5)
+    flow[:, 0], flow[:, 1] = 1.5, -2.0
+    up = upsample_flow(flow, (16, 20))
+    assert up.shape == (1, 2, 16, 20)
+    torch.testing.assert_close(up[0, 0], torch.full((16, 20), 6.0))
+    torch.testing.assert_close(up[0, 1], torch.full((16, 20), -8.0))
+    # a linear ramp stays a ramp at pixel centres (align_corners=False): centre of coarse col k -> 4k + 1.5
+    ramp = torch.arange(5.0).view(1, 1, 1, 5).expand(1, 2, 4, 5).contiguous()
+    up = upsample_flow(ramp, (16, 20))
+    torch.testing.assert_close(up[0, 0, 0, 5:15], 4 * ((torch.arange(5.0, 15.0) - 1.5) / 4))
+
+
+def _tiny_batch(seed: int, h: int, w: int, sizes=(9, 7)):
+    rng = np.random.default_rng(seed)
+    n = sum(sizes)
+    x = torch.tensor(rng.uniform(0.3, w - 1.3, n))
+    y = torch.tensor(rng.uniform(0.3, h - 1.3, n))
+    tau = torch.tensor(np.concatenate([np.sort(rng.uniform(0, 1, s)) for s in sizes]))
+    pol = torch.tensor(rng.integers(0, 2, n))
+    offsets = torch.tensor(np.concatenate([[0], np.cumsum(sizes)]))
+    return {"x": x, "y": y, "tau": tau, "pol": pol, "offsets": offsets}
+
+
+@pytest.mark.parametrize("backend", ["torch", "numba"])
+def test_gradcheck_sampling_and_loss(backend):
+    h, w = 4, 6
+    batch = _tiny_batch(0, h, w)
+    gen = torch.Generator().manual_seed(0)
+    coarse = (0.3 * torch.randn(2, 2, 2, 3, generator=gen, dtype=torch.float64)).requires_grad_()
+    fine = (0.3 * torch.randn(2, 2, h, w, generator=gen, dtype=torch.float64)).requires_grad_()
+
+    def fn(a, b):
+        return flow_loss([a, b], batch, num_bins=3, backend=backend)["loss"]
+
+    assert torch.autograd.gradcheck(fn, (coarse, fine), eps=1e-6, atol=1e-5, rtol=1e-4)
+
+
+def test_backends_agree_and_terms():
+    h, w = 8, 12
+    batch = _tiny_batch(1, h, w, sizes=(20, 0, 13))
+    gen = torch.Generator().manual_seed(1)
+    flows = [torch.randn(3, 2, h // 2, w // 2, generator=gen, dtype=torch.float64),
+             torch.randn(3, 2, h, w, generator=gen, dtype=torch.float64)]
+    a = flow_loss(flows, batch, num_bins=5, backend="numba", lambda_smooth=0.5)
+    b = flow_loss(flows, batch, num_bins=5, backend="torch", lambda_smooth=0.5)
+    assert set(a) == {"loss", "timestamp", "smooth", "timestamp_0", "timestamp_1", "smooth_0", "smooth_1"}
+    for k in a:
+        assert a[k].item() == pytest.approx(b[k].item(), rel=1e-9)
+    assert a["loss"].item() == pytest.approx(a["timestamp"].item() + a["smooth"].item())
+    assert a["smooth"].item() == pytest.approx(0.5 * (a["smooth_0"].item() + a["smooth_1"].item()))
+    # the finest scale's term is the timestamp loss of the sampled flow times (B - 1)
+    uv = sample_flow_at_events(flows[1], batch["x"], batch["y"], batch["offsets"]) * 4
+    direct = timestamp_loss(batch["x"], batch["y"], batch["tau"], batch["pol"], uv[:, 0].contiguous(),
+                            uv[:, 1].contiguous(), h, w, batch["offsets"], backend="torch")
+    assert a["timestamp_1"].item() == pytest.approx(direct.item(), rel=1e-9)
+    with pytest.raises(ValueError, match="num_bins"):
+        flow_loss(flows, batch)
+    with pytest.raises(KeyError, match="tau"):
+        flow_loss(flows, {k: v for k, v in batch.items() if k != "tau"}, num_bins=5)
+
+
+def test_true_flow_beats_zero_flow():
+    h, w, nb = 64, 80, 9
+    win = make_window("translation", (h, w), flow=(8.0, -5.0), seed=0, max_events=4000)
+    ev = win.events
+    t0, t1 = float(ev.t[0]), float(ev.t[-1])
+    batch = {"x": torch.tensor(ev.x), "y": torch.tensor(ev.y),
+             "tau": torch.tensor((ev.t - t0) / (t1 - t0)), "pol": torch.tensor((ev.p <= 0).astype(np.int64)),
+             "offsets": torch.tensor([0, len(ev)])}
+    per_window = np.array([8.0, -5.0]) * (t1 - t0) / (win.t1_s - win.t0_s)  # px over [t0, t1]
+    true_flows, zero_flows = [], []
+    for s in (8, 4, 2, 1):
+        f = torch.zeros(1, 2, h // s, w // s, dtype=torch.float64)
+        zero_flows.append(f.clone())
+        f[:, 0], f[:, 1] = per_window[0] / (nb - 1) / s, per_window[1] / (nb - 1) / s
+        true_flows.append(f)
+    good = flow_loss(true_flows, batch, num_bins=nb)
+    zero = flow_loss(zero_flows, batch, num_bins=nb)
+    for s in range(4):
+        assert good[f"timestamp_{s}"] < zero[f"timestamp_{s}"]
+        assert good[f"timestamp_{s}"].item() == pytest.approx(good["timestamp_3"].item(), rel=1e-5)
+    assert good["loss"] < zero["loss"]

@@ -1,0 +1,86 @@
+"""learned.network.FlowNet: shapes, parameter counts, seeded init, channels_last, input checks."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from learned.network import WIDTHS, FlowNet, count_parameters
+
+# exact counts at num_bins = 9; ../shared/DESIGN.md: 14.1 M, 3.5 M, 0.89 M
+COUNTS = {"full": 14_132_584, "half": 3_536_568, "quarter": 885_856}
+DESIGN_M = {"full": 14.1, "half": 3.5, "quarter": 0.89}
+
+
+@pytest.mark.parametrize("width", sorted(WIDTHS))
+def test_parameter_counts(width):
+    n = count_parameters(FlowNet(num_bins=9, width=width))
+    assert n == COUNTS[width]
+    assert abs(n / 1e6 - DESIGN_M[width]) / DESIGN_M[width] < 0.02
+    assert count_parameters(FlowNet(9, base_channels=WIDTHS[width])) == n
+
+
+@pytest.mark.parametrize("size", [(256, 256), (48, 80)])
+def test_output_shapes(size):
+    h, w = size
+    net = FlowNet(num_bins=5, base_channels=4, seed=0)
+    with torch.no_grad():
+        flows = net(torch.randn(2, 5, h, w, generator=torch.Generator().manual_seed(0)))
+    assert [tuple(f.shape) for f in flows] == [(2, 2, h // s, w // s) for s in (8, 4, 2, 1)]
+    assert all(f.dtype == torch.float32 and torch.isfinite(f).all() for f in flows)
+
+
+def test_seeded_init_is_deterministic():
+    a = FlowNet(9, base_channels=4, seed=3).state_dict()
+    b = FlowNet(9, base_channels=4, seed=3).state_dict()
+    c = FlowNet(9, base_channels=4, seed=4).state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert any(not torch.equal(a[k], c[k]) for k in a)
+    torch.manual_seed(0)
+    d = FlowNet(9, base_channels=4, seed=3).state_dict()
+    torch.manual_seed(1)
+    e = FlowNet(9, base_channels=4, seed=3).state_dict()
+    assert all(torch.equal(d[k], e[k]) for k in d)  # the global RNG plays no part
+
+
+def test_channels_last_matches_default():
+    net = FlowNet(3, base_channels=4, seed=1)
+    x = torch.randn(1, 3, 32, 48, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        want = net(x)
+        net_cl = net.to(memory_format=torch.channels_last)
+        got = net_cl(x.contiguous(memory_format=torch.channels_last))
+    for a, b in zip(want, got, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+
+
+def test_tanh_head_is_bounded():
+    net = FlowNet(3, base_channels=4, max_flow_px_per_bin=0.01, seed=0)
+    with torch.no_grad():
+        flows = net(100 * torch.randn(1, 3, 16, 16, generator=torch.Generator().manual_seed(0)))
+    assert all(f.abs().max() <= 0.01 + 1e-7 for f in flows)
+
+
+def test_gradient_reaches_every_parameter():
+    net = FlowNet(3, base_channels=4, seed=0)
+    flows = net(torch.randn(1, 3, 16, 32, generator=torch.Generator().manual_seed(2)))
+    sum(f.square().mean() for f in flows).backward()
+    assert all(p.grad is not None for p in net.parameters())
+
+
+def test_bad_inputs():
+    net = FlowNet(9, base_channels=4)
+    with pytest.raises(ValueError, match="multiple of 16"):
+        net(torch.zeros(1, 9, 40, 48))
+    with pytest.raises(ValueError, match="multiple of 16"):
+        net(torch.zeros(1, 9, 32, 50))
+    with pytest.raises(ValueError, match="4 channels.*num_bins=9"):
+        net(torch.zeros(1, 4, 32, 32))
+    with pytest.raises(ValueError, match=r"\(N, B, H, W\)"):
+        net(torch.zeros(9, 32, 32))
+    with pytest.raises(ValueError, match="width must be one of"):
+        FlowNet(width="tiny")
+    with pytest.raises(ValueError, match="base_channels"):
+        FlowNet(base_channels=3)
+    with pytest.raises(ValueError, match="seed"):
+        FlowNet(base_channels=4, seed=-1)
