@@ -10,7 +10,7 @@ the result has one, otherwise every other field of a dataclass result holding an
 more). See :func:`result_to_record`.
 
 An *event source* gives a window's events by index range: ``sensor_size`` (H, W), ``num_events`` and
-``events(i0, i1) -> Events``. :class:`InMemorySource` wraps loaded events; ``eval.mvsec.MvsecData``
+``events(i0, i1) -> Events``. :class:`InMemorySource` wraps loaded events; ``cmax.mvsec.MvsecData``
 reads a file lazily and pickles as its path, so worker processes read only their own windows. A
 source may have a ``close()`` method: it is called before worker processes are started, and the source
 must then reopen its file lazily (a file handle must not be shared across ``fork``).

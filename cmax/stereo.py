@@ -57,7 +57,7 @@ class StereoEgomotionSolver:
         left, right: rectified cameras of one size; ``right.baseline_m`` > 0 (from
             :meth:`PinholeCamera.from_calibration` of the right camera).
         right_source: the right camera's events: an :class:`~cmax.events.Events`, or anything with
-            ``events_between_times(t0_s, t1_s)`` (``eval.mvsec.MvsecData``); may be None when every call
+            ``events_between_times(t0_s, t1_s)`` (``cmax.mvsec.MvsecData``); may be None when every call
             passes ``right_events``.
         config: the monocular solver's settings (default :class:`EgomotionConfig`).
         speeds_m_per_s: the candidate speeds (m/s; default :data:`DEFAULT_SPEEDS_M_PER_S`).

@@ -7,7 +7,7 @@ grayscale frame ``i`` to frame ``i + dt``. For every window (MVSEC.md section 4)
 1. GT displacement over ``[t0, t1]`` by EV-FlowNet's propagation of ``flow_dist``
    (:func:`eval.flow_gt.propagate_flow_gt`);
 2. the event-count image of the window's events ``t0 <= t < t1`` (the data file's frame-window index
-   range, :meth:`eval.mvsec.MvsecData.frame_windows`);
+   range, :meth:`cmax.mvsec.MvsecData.frame_windows`);
 3. the predicted displacement ``flow_px_per_s * (t1 - t0)`` [px];
 4. :func:`eval.metrics.flow_error` under the protocol (``standard``, ``evflownet`` or any
    :class:`eval.protocols.FlowProtocol`); outdoor sequences (names starting with ``outdoor``) drop the hood.
@@ -84,6 +84,7 @@ from tqdm import tqdm
 
 from cmax.atomic import write_text_atomic
 from cmax.events import EventsError
+from cmax.mvsec import MvsecData, MvsecFormatError
 from cmax.result_file import ResultFileError, read_result, read_window_flow
 from eval.flow_gt import FlowGTError, propagate_flow_gt
 from eval.metrics import (
@@ -98,7 +99,6 @@ from eval.metrics import (
     pose_at,
     relative_pose,
 )
-from eval.mvsec import MvsecData, MvsecFormatError
 from eval.mvsec_gt import MvsecGT, MvsecGTError, load_evflownet_flow_npz
 from eval.protocols import (
     EVALUATED_SECTIONS,

@@ -1,7 +1,11 @@
 """Learned motion estimation on the shared loss kernels (torch): the timestamp-loss op over the numba
 kernel (:mod:`learned.ops`), its torch-native twin and the backend selector (:mod:`learned.torch_loss`),
-and the event volume in torch (:mod:`learned.volume`). ``cmax`` never imports this package."""
+the event volume in torch (:mod:`learned.volume`), the flow network (:mod:`learned.network`), its
+multi-scale training loss (:mod:`learned.losses`) and the event-window dataset (:mod:`learned.dataset`,
+imported on its own: it opens HDF5 files). ``cmax`` never imports this package."""
 
+from .losses import charbonnier_smoothness_torch, flow_loss, sample_flow_at_events, upsample_flow
+from .network import WIDTHS, FlowNet, count_parameters
 from .ops import (
     NumbaTimestampLoss,
     batched_timestamp_loss_op,
@@ -13,23 +17,23 @@ from .torch_loss import TimestampLossModule, pick_backend, timestamp_loss, times
 from .volume import batched_event_volume, event_volume, event_volume_from_events
 
 __all__ = [
+    "WIDTHS",
+    "FlowNet",
     "NumbaTimestampLoss",
     "TimestampLossModule",
     "batched_event_volume",
     "batched_timestamp_loss_op",
+    "charbonnier_smoothness_torch",
     "concat_samples",
+    "count_parameters",
     "event_volume",
     "event_volume_from_events",
+    "flow_loss",
     "offsets_from_sizes",
     "pick_backend",
+    "sample_flow_at_events",
     "timestamp_loss",
     "timestamp_loss_op",
     "timestamp_loss_torch",
+    "upsample_flow",
 ]
-
-# the flow network and its training loss (learned.dataset is imported on its own: it reads files through eval.mvsec)
-from .losses import charbonnier_smoothness_torch, flow_loss, sample_flow_at_events, upsample_flow  # noqa: E402
-from .network import WIDTHS, FlowNet, count_parameters  # noqa: E402
-
-__all__ += ["WIDTHS", "FlowNet", "charbonnier_smoothness_torch", "count_parameters", "flow_loss",
-            "sample_flow_at_events", "upsample_flow"]

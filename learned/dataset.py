@@ -35,7 +35,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from eval.mvsec import MvsecData
+from cmax.mvsec import MvsecData
 
 from .ops import offsets_from_sizes
 from .volume import event_volume
@@ -57,7 +57,7 @@ class EventWindowDataset(Dataset):
     Raises:
         FileNotFoundError: a file does not exist.
         ValueError: a file with fewer than ``num_events`` events; a crop larger than a sensor; bad
-            arguments. (eval.mvsec.MvsecFormatError, a ValueError, for a file that is not MVSEC-format.)
+            arguments. (cmax.mvsec.MvsecFormatError, a ValueError, for a file that is not MVSEC-format.)
     """
 
     def __init__(self, files: str | os.PathLike | Sequence[str | os.PathLike], num_events: int = 30000,

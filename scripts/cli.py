@@ -40,10 +40,10 @@ import numpy as np
 
 from cmax.driver import DriverError, InMemorySource, run_windows, windows_by_count, windows_by_time
 from cmax.events import EventsError, load_npz
+from cmax.mvsec import MvsecData, MvsecFormatError
 from cmax.patch_flow import PatchFlowConfig, solve_patch_flow
 from cmax.result_file import ResultFileError, read_result, summarize
 from eval.evaluate import EvaluationError, evaluate_flow
-from eval.mvsec import MvsecData, MvsecFormatError
 from eval.protocols import PROTOCOLS
 from eval.tables import FLOW_SEQUENCES, TableError, flow_table, load_results, tables_from_dirs, write_text_atomic
 

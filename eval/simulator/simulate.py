@@ -451,8 +451,8 @@ def _calibration(rig: StereoRig):
 
 def write_result(result: SimResult, out_dir, name: str) -> dict:
     """Write ``NAME_data.hdf5``, ``NAME_gt.hdf5`` and ``NAME_calib/`` under ``out_dir``; returns the paths."""
+    from cmax.mvsec import write_mvsec_data
     from eval.calibration import write_camchain, write_rectification_maps
-    from eval.mvsec import write_mvsec_data
     from eval.mvsec_gt import write_mvsec_gt
 
     out = Path(out_dir)

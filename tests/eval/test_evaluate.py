@@ -10,9 +10,9 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 import eval.evaluate as ev_mod
+from cmax.mvsec import MvsecData, write_mvsec_data
 from cmax.result_file import SolveResult, write_result
 from eval.evaluate import EvaluationError, evaluate_flow, match_frame_windows, sequence_name_from_path
-from eval.mvsec import MvsecData, write_mvsec_data
 from eval.mvsec_gt import write_mvsec_gt
 from eval.protocols import EvaluatedSection, get_protocol
 from eval.tables import load_results

@@ -225,8 +225,8 @@ def _h5_contents(path):
 
 
 def test_write_and_read_back(tmp_path):
+    from cmax.mvsec import MvsecData
     from eval.calibration import raw_to_rectified, read_camchain, read_rectification_maps
-    from eval.mvsec import MvsecData
     from eval.mvsec_gt import MvsecGT
     from eval.simulator.simulate import _calibration
 

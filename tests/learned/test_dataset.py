@@ -7,8 +7,8 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
+from cmax.mvsec import MvsecData, write_mvsec_data
 from cmax.volume import event_volume as cmax_volume
-from eval.mvsec import MvsecData, write_mvsec_data
 from eval.simulator import simulate
 from learned.dataset import EventWindowDataset, collate_event_windows
 from learned.losses import flow_loss

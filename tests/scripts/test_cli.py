@@ -10,8 +10,8 @@ import h5py
 import numpy as np
 import pytest
 
+from cmax.mvsec import write_mvsec_data
 from cmax.result_file import REQUIRED_KEYS, read_result
-from eval.mvsec import write_mvsec_data
 from scripts.cli import main
 
 H, W = 48, 64

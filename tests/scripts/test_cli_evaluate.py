@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from eval.mvsec import MvsecData
+from cmax.mvsec import MvsecData
 from eval.mvsec_gt import MvsecGT
 from scripts.cli import main
 from tests.eval.test_evaluate import PNG, V, make_pred, make_sequence

@@ -33,8 +33,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from cmax.atomic import atomic_path
-from cmax.events import Events, EventsError, from_mvsec
+from .atomic import atomic_path
+from .events import Events, EventsError, from_mvsec
 
 __all__ = [
     "DEFAULT_SENSOR_SIZE",

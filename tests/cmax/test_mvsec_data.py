@@ -8,7 +8,7 @@ import h5py
 import numpy as np
 import pytest
 
-from eval.mvsec import DEFAULT_SENSOR_SIZE, MvsecData, MvsecFormatError, write_mvsec_data
+from cmax.mvsec import DEFAULT_SENSOR_SIZE, MvsecData, MvsecFormatError, write_mvsec_data
 
 H, W = 12, 16
 
