@@ -26,6 +26,10 @@ tables from the ``metrics.json`` files under the folders (:func:`eval.tables.tab
 
 ``cmax simulate SCENE --out DIR [--name N] [--duration S] [--seed K]`` writes a simulated sequence in
 MVSEC layout (:func:`eval.simulator.simulate`); ``cmax simulate --list`` lists the scenes.
+
+``cmax train --data FILE [FILE ...] --out RUN_DIR [--config cfg.toml] [--resume] [--steps N]`` trains the
+flow network (:func:`learned.train.train`); ``cmax predict --checkpoint C --data D --dt 1|4 --out
+RESULT.h5`` writes its flow as a result file (:func:`learned.predict.predict`) for ``cmax evaluate``.
 """
 
 from __future__ import annotations
@@ -413,6 +417,77 @@ def _run_simulate(args) -> int:
     return 0
 
 
+# -- train / predict (learned flow; torch is imported only by these commands) ---------------------------------
+
+def _add_train(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", required=True, nargs="+", metavar="FILE", help="MVSEC-format *_data.hdf5 file(s)")
+    p.add_argument("--out", required=True, metavar="RUN_DIR", help="run folder (checkpoint.pt, metrics.csv)")
+    p.add_argument("--config", default=None, metavar="cfg.toml",
+                   help="TrainConfig fields (top level or a [train] table); default: the paper's defaults, or "
+                        "with --resume the run's own config.json")
+    p.add_argument("--resume", action="store_true", help="continue the run in RUN_DIR exactly")
+    p.add_argument("--steps", type=int, default=None, metavar="N", help="total optimiser steps (overrides the config)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _run_train(args) -> int:
+    import dataclasses
+    import json
+
+    from learned.train import CheckpointError, TrainConfig, TrainingError, train
+
+    if args.steps is not None and args.steps < 1:
+        raise CliError(f"--steps must be >= 1, got {args.steps}")
+    try:
+        saved = Path(args.out) / "config.json"
+        if args.config is not None:
+            config = TrainConfig.from_toml(args.config)
+        elif args.resume and saved.is_file():
+            config = TrainConfig.from_dict(json.loads(saved.read_text(encoding="utf-8")))
+        else:
+            config = TrainConfig()
+        if args.steps is not None:
+            config = dataclasses.replace(config, steps=int(args.steps))
+        s = train(config, args.data, args.out, resume=args.resume, progress=not args.no_progress)
+    except (CheckpointError, TrainingError, ValueError, RuntimeError) as exc:
+        raise CliError(str(exc)) from exc
+    loss = "n/a" if s["final_loss"] is None else f"{s['final_loss']:.5g}"
+    print(f"cmax train: steps {s['start_step']} -> {s['steps']} in {s['seconds']:.1f} s, last loss {loss}")
+    print(f"  checkpoint -> {s['checkpoint']}\n  metrics -> {s['metrics']}")
+    return 0
+
+
+def _add_predict(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--checkpoint", required=True, metavar="C", help="checkpoint.pt of cmax train")
+    p.add_argument("--data", required=True, metavar="D", help="MVSEC-format *_data.hdf5")
+    p.add_argument("--dt", required=True, type=int, choices=(1, 4), help="window: grayscale frame i to i+dt")
+    p.add_argument("--out", required=True, metavar="RESULT.h5", help="result file to write")
+    p.add_argument("--num-events", type=int, default=None, metavar="N",
+                   help="events per network input (default: the checkpoint's training N; the paper: 15000 "
+                        "indoors, 30000 outdoors)")
+    p.add_argument("--full-sensor", action="store_true",
+                   help="run on the whole sensor (padded to a multiple of 16) instead of the central crop")
+    p.add_argument("--camera", choices=("left", "right"), default="left", help="camera (default left)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _run_predict(args) -> int:
+    from learned.predict import predict
+    from learned.train import CheckpointError
+
+    if args.num_events is not None and args.num_events < 2:
+        raise CliError(f"--num-events must be >= 2, got {args.num_events}")
+    try:
+        path = predict(args.checkpoint, args.data, args.dt, args.out, num_events=args.num_events,
+                       region="full" if args.full_sensor else "crop", camera=args.camera,
+                       progress=not args.no_progress)
+    except (CheckpointError, ValueError) as exc:
+        raise CliError(str(exc)) from exc
+    s = summarize(read_result(path, load_flow=False))
+    print(f"cmax predict: {s['windows']} windows (ok {s['ok']}, flagged {s['flagged']}) -> {path}")
+    return 0
+
+
 # -- the command table ------------------------------------------------------------------------------------
 
 COMMANDS = [
@@ -421,6 +496,9 @@ COMMANDS = [
      _run_evaluate),
     ("tables", "the paper's result tables from evaluation folders", _add_tables, _run_tables),
     ("simulate", "simulate a scene with exact ground truth, in MVSEC layout", _add_simulate, _run_simulate),
+    ("train", "train the flow network without labels (checkpoints, metrics.csv, --resume)", _add_train, _run_train),
+    ("predict", "flow of a trained network on the frame windows of an MVSEC file (a result file)", _add_predict,
+     _run_predict),
 ]
 """``(name, one-line help, add_arguments(parser), run(args) -> exit status)`` of each subcommand."""
 

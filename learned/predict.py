@@ -1,0 +1,149 @@
+"""Flow of a trained network (:mod:`learned.train` checkpoint) on the frame windows of an MVSEC-format
+file, written as the common result file (:mod:`cmax.result_file`) so that ``cmax evaluate`` scores the
+network and the CMax solvers the same way.
+
+Windows: grayscale frame ``i`` to frame ``i + dt`` (:meth:`cmax.mvsec.MvsecData.frame_windows`). The
+network sees the ``num_events`` events centred on the window (centred on the event at the window's
+mid time; shifted to stay inside the file; all events if the file holds fewer), as in the paper
+(Zhu et al. 2019, sec. 5.2: 15000 events indoors, 30000 outdoors; default here the checkpoint's
+training N). Input region (``region``):
+
+* ``"crop"`` (default): the central crop of the training size (256 x 256 in the paper); the flow
+  outside it is **zero** and the result's attribute ``flow_region`` = ``[x0, y0, w, h]`` says where it
+  was predicted (``flow_outside_region = "zero"``);
+* ``"full"``: the whole sensor, zero-padded at the bottom / right to a multiple of 16 and the flow
+  cropped back (the network is fully convolutional).
+
+Units: the network outputs px per bin over the input events' span ``t_N - t_0`` (first and last of
+the N events); px/s is ``(u, v) (B - 1) / (t_N - t_0)`` (the paper's conversion to px over ``dt`` is
+this times ``dt``, which the evaluation does with the window length).
+
+Per-window status: ``ok``, ``too_few_events`` (fewer than 2 input events) or ``zero_duration``; flagged
+windows have zero flow. ``loss_before`` / ``loss_after`` are NaN (no optimisation); ``seconds`` is the
+inference time; ``num_events`` the events of the window itself; extras ``input_t0_s``, ``input_t1_s``,
+``input_num_events`` describe the network input.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from cmax.mvsec import MvsecData
+from cmax.result_file import ResultWriter, WindowRecord
+
+from .train import load_checkpoint, model_from_checkpoint
+from .volume import event_volume
+
+__all__ = ["predict"]
+
+_REGIONS = ("crop", "full")
+
+
+def _input_range(n: int, centre: int, count: int) -> tuple[int, int]:
+    """Event index range of ``count`` events centred on ``centre``, kept inside ``[0, n)``."""
+    if count >= n:
+        return 0, n
+    i0 = min(max(centre - count // 2, 0), n - count)
+    return i0, i0 + count
+
+
+def predict(checkpoint: str | os.PathLike, data_file: str | os.PathLike, dt: int, out: str | os.PathLike, *,
+            num_events: int | None = None, region: str = "crop", camera: str = "left", frame_step: int = 1,
+            device: str = "cpu", progress: bool = True) -> Path:
+    """Predict the flow of every frame window of ``data_file`` and write the result file ``out``.
+
+    Args:
+        checkpoint: a ``checkpoint.pt`` of :func:`learned.train.train`.
+        data_file: MVSEC-format ``*_data.hdf5`` (with grayscale frame times and event indices).
+        dt: window length in grayscale frames (1 or 4 in the paper). out: the result file (atomic).
+        num_events: events per network input (default: the checkpoint's training ``num_events``).
+        region: ``"crop"`` (central crop of the training size) or ``"full"`` (see the module docstring).
+        camera: ``"left"`` / ``"right"``. frame_step: windows start at frames 0, S, 2S, ...
+        device: torch device. progress: a tqdm bar.
+
+    Returns: the path of the result file.
+
+    Raises:
+        learned.train.CheckpointError: a bad checkpoint. ValueError: bad arguments, a crop larger than
+        the sensor. cmax.mvsec.MvsecFormatError: a data file that is not MVSEC-format.
+    """
+    if region not in _REGIONS:
+        raise ValueError(f"region must be one of {_REGIONS}, got {region!r}")
+    if isinstance(dt, bool) or int(dt) != dt or int(dt) < 1:
+        raise ValueError(f"dt must be a positive number of frames, got {dt!r}")
+    dt = int(dt)
+    ckpt = load_checkpoint(checkpoint)
+    model = model_from_checkpoint(ckpt, checkpoint).to(device).eval()
+    cfg = ckpt["config"]
+    bins = int(ckpt["arch"]["num_bins"])
+    count = int(cfg["num_events"] if num_events is None else num_events)
+    if count < 2:
+        raise ValueError(f"num_events must be >= 2, got {num_events}")
+    out = Path(out)
+    data_file = Path(data_file)
+    if out.resolve() == data_file.resolve():
+        raise ValueError("out must not be the input data file")
+    data = MvsecData(data_file, camera).open()
+    try:
+        big_h, big_w = data.sensor_size
+        if region == "crop":
+            ch, cw = int(cfg["crop"][0]), int(cfg["crop"][1])
+            if ch > big_h or cw > big_w:
+                raise ValueError(f"the checkpoint's crop {ch} x {cw} (H x W) is larger than the sensor of "
+                                 f"{data_file}, {big_h} x {big_w}; use region='full' (--full-sensor)")
+            y0, x0 = (big_h - ch) // 2, (big_w - cw) // 2
+            in_h, in_w = ch, cw
+        else:
+            ch, cw, y0, x0 = big_h, big_w, 0, 0
+            in_h, in_w = -(-big_h // 16) * 16, -(-big_w // 16) * 16
+        windows = data.frame_windows(dt, step=frame_step)
+        n = data.num_events
+        attrs = {"method": "learned_flow", "source_file": str(data_file.resolve()), "camera": camera,
+                 "input_format": "mvsec", "windowing": "frames", "dt_frames": dt, "frame_step": int(frame_step),
+                 "checkpoint": str(Path(checkpoint).resolve()), "checkpoint_step": int(ckpt["step"]),
+                 "network": dict(ckpt["arch"]), "input_num_events": count, "region": region,
+                 "flow_region": [x0, y0, cw, ch], "flow_outside_region": "zero" if region == "crop" else "none",
+                 "network_input_size": [in_h, in_w],
+                 "unit_conversion": "px/s = (u, v) * (B - 1) / (t_N - t_0), (u, v) in px per bin"}
+        specs = {"input_t0_s": ((), np.float64), "input_t1_s": ((), np.float64),
+                 "input_num_events": ((), np.int64)}
+        with ResultWriter(out, len(windows), (big_h, big_w), attrs, specs) as writer:
+            for k, (t0, t1, e0, e1) in enumerate(tqdm(windows, disable=not progress, desc="predict",
+                                                      unit="window", dynamic_ncols=True)):
+                start = time.perf_counter()
+                flow = np.zeros((2, big_h, big_w), dtype=np.float32)
+                centre = data.search_time(0.5 * (t0 + t1))
+                i0, i1 = _input_range(n, centre, count)
+                extras = {"input_t0_s": np.nan, "input_t1_s": np.nan, "input_num_events": i1 - i0}
+                status = "ok"
+                if i1 - i0 < 2:
+                    status = "too_few_events"
+                else:
+                    ev = data.events(i0, i1)
+                    tn0, tn1 = float(ev.t[0]), float(ev.t[-1])
+                    extras["input_t0_s"], extras["input_t1_s"] = tn0, tn1
+                    if not tn1 > tn0 or not t1 > t0:
+                        status = "zero_duration"
+                    else:
+                        xs = ev.x.astype(np.float32) - np.float32(x0)
+                        ys = ev.y.astype(np.float32) - np.float32(y0)
+                        keep = (xs >= 0) & (xs <= cw - 1) & (ys >= 0) & (ys <= ch - 1)
+                        vol = event_volume(torch.from_numpy(xs[keep]), torch.from_numpy(ys[keep]),
+                                           torch.from_numpy(ev.t[keep].copy()), torch.from_numpy(ev.p[keep].copy()),
+                                           bins, in_h, in_w, t0_s=tn0, t1_s=tn1)
+                        with torch.no_grad():
+                            uv = model(vol.unsqueeze(0).to(device))[-1][0, :, :ch, :cw].double().cpu().numpy()
+                        flow[:, y0:y0 + ch, x0:x0 + cw] = uv * (bins - 1) / (tn1 - tn0)
+                writer.write(k, WindowRecord(
+                    t0_s=t0, t1_s=t1, flow_px_per_s=flow, loss_before=np.nan, loss_after=np.nan,
+                    seconds=time.perf_counter() - start, iterations=0, num_events=e1 - e0, status=status,
+                    event_i0=e0, event_i1=e1, extras=extras))
+    finally:
+        data.close()
+    return out

@@ -1,0 +1,96 @@
+"""learned.predict: the result file of a (tiny, barely trained) network, its units, crop and evaluation."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from cmax.mvsec import MvsecData
+from cmax.result_file import read_result
+from eval.evaluate import evaluate_flow
+from eval.simulator import simulate
+from learned.predict import predict
+from learned.train import CheckpointError, TrainConfig, load_checkpoint, model_from_checkpoint, train
+from learned.volume import event_volume
+
+CFG = TrainConfig(num_events=600, crop=(32, 64), num_bins=5, batch_size=2, steps=1, checkpoint_every=1, seed=1)
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim")
+    paths = simulate("indoor_flying", out, duration_s=0.2, seed=0, progress=False, camera_scale=0.25)
+    run = tmp_path_factory.mktemp("run")
+    train(CFG, paths["data"], run, progress=False)
+    return paths, run / "checkpoint.pt"
+
+
+def test_result_file_shape_crop_and_units(setup, tmp_path):
+    paths, ckpt_path = setup
+    out = predict(ckpt_path, paths["data"], 1, tmp_path / "pred.h5", progress=False)
+    r = read_result(out)
+    data = MvsecData(paths["data"])
+    windows = data.frame_windows(1)
+    big_h, big_w = data.sensor_size
+    assert len(r) == len(windows) and r.flow_px_per_s.shape == (len(windows), 2, big_h, big_w)
+    assert all(s == "ok" for s in r.status)
+    assert r.attrs["dt_frames"] == 1 and r.attrs["method"] == "learned_flow"
+    x0, y0, w, h = r.attrs["flow_region"]
+    assert (w, h) == (64, 32) and (x0, y0) == ((big_w - 64) // 2, (big_h - 32) // 2)
+    inside = np.zeros((big_h, big_w), dtype=bool)
+    inside[y0:y0 + h, x0:x0 + w] = True
+    assert np.all(r.flow_px_per_s[:, :, ~inside] == 0) and np.any(r.flow_px_per_s[:, :, inside] != 0)
+    np.testing.assert_array_equal(r.event_i0, [w_[2] for w_ in windows])
+    # window 0 by hand: the 600 events centred on the window, px per bin -> px/s
+    t0, t1, _, _ = windows[0]
+    c = data.search_time(0.5 * (t0 + t1))
+    i0 = min(max(c - 300, 0), data.num_events - 600)
+    ev = data.events(i0, i0 + 600)
+    tn0, tn1 = float(ev.t[0]), float(ev.t[-1])
+    assert (r.extras["input_t0_s"][0], r.extras["input_t1_s"][0]) == (tn0, tn1)
+    xs, ys = ev.x.astype(np.float32) - x0, ev.y.astype(np.float32) - y0
+    keep = (xs >= 0) & (xs <= w - 1) & (ys >= 0) & (ys <= h - 1)
+    vol = event_volume(torch.from_numpy(xs[keep]), torch.from_numpy(ys[keep]), torch.from_numpy(ev.t[keep].copy()),
+                       torch.from_numpy(ev.p[keep].copy()), 5, h, w, t0_s=tn0, t1_s=tn1)
+    model = model_from_checkpoint(load_checkpoint(ckpt_path)).eval()
+    with torch.no_grad():
+        uv = model(vol[None])[-1][0].double().numpy()
+    np.testing.assert_allclose(r.flow_px_per_s[0][:, y0:y0 + h, x0:x0 + w], uv * 4 / (tn1 - tn0), rtol=1e-5)
+
+
+def test_full_sensor_dt4_and_evaluate_scores_it(setup, tmp_path):
+    paths, ckpt_path = setup
+    out = predict(ckpt_path, paths["data"], 4, tmp_path / "pred4.h5", region="full", num_events=500,
+                  progress=False)
+    r = read_result(out)
+    assert len(r) == len(MvsecData(paths["data"]).frame_windows(4))
+    assert r.attrs["network_input_size"] == [80, 96] and r.attrs["flow_region"] == [0, 0, 86, 65]
+    assert set(r.extras["input_num_events"].tolist()) == {500}
+    assert np.count_nonzero(r.flow_px_per_s[0, 0]) > 0.9 * r.flow_px_per_s[0, 0].size
+    m = evaluate_flow(paths["data"], paths["gt"], out, 4, "standard", tmp_path / "eval", progress=False,
+                      section="all", figures=0)
+    assert math.isfinite(m["sequence_metrics"]["aee"]) and m["sequence_metrics"]["n_windows"] == len(r)
+
+
+def test_bad_checkpoints_and_arguments(setup, tmp_path):
+    paths, ckpt_path = setup
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"\x00" * 10)
+    with pytest.raises(CheckpointError, match="cannot read"):
+        predict(junk, paths["data"], 1, tmp_path / "p.h5", progress=False)
+    ckpt = load_checkpoint(ckpt_path)
+    ckpt["arch"] = {**ckpt["arch"], "base_channels": 32}
+    torch.save(ckpt, tmp_path / "other.pt")
+    with pytest.raises(CheckpointError, match="do not fit the architecture"):
+        predict(tmp_path / "other.pt", paths["data"], 1, tmp_path / "p.h5", progress=False)
+    big = load_checkpoint(ckpt_path)
+    big["config"] = {**big["config"], "crop": [64, 96]}
+    torch.save(big, tmp_path / "big.pt")
+    with pytest.raises(ValueError, match="larger than the sensor"):
+        predict(tmp_path / "big.pt", paths["data"], 1, tmp_path / "p.h5", progress=False)
+    with pytest.raises(ValueError, match="region"):
+        predict(ckpt_path, paths["data"], 1, tmp_path / "p.h5", region="middle", progress=False)
+    assert not (tmp_path / "p.h5").exists()

@@ -1,0 +1,196 @@
+"""learned.train: config (TOML), exact resume, metrics log, NaN stop, refused checkpoints."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import shutil
+
+import pytest
+import torch
+
+import learned.train as train_mod
+from eval.simulator import simulate
+from learned.train import CheckpointError, TrainConfig, TrainingError, load_checkpoint, train
+
+# 6362 events in the file: 10 samples of 600, 5 batches of 2 per epoch, so 6 steps cross an epoch boundary
+# (and the learning-rate decay, every epoch here); the resume at step 3 is mid-epoch.
+CFG = TrainConfig(num_events=600, crop=(32, 64), num_bins=5, batch_size=2, steps=6, checkpoint_every=3,
+                  lr=1e-3, lr_decay=0.5, lr_decay_epochs=1, seed=3)
+
+
+@pytest.fixture(scope="module")
+def sim_file(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim")
+    return simulate("indoor_flying", out, duration_s=0.2, seed=0, progress=False, camera_scale=0.25)["data"]
+
+
+@pytest.fixture(scope="module")
+def straight(sim_file, tmp_path_factory):
+    run = tmp_path_factory.mktemp("straight")
+    return train(CFG, sim_file, run, progress=False), run
+
+
+def _rows(path):
+    with open(path, newline="") as fh:
+        rows = list(csv.reader(fh))
+    return [r[:-1] for r in rows]  # all but the wall-clock seconds
+
+
+def _same_weights(a, b):
+    ma, mb = load_checkpoint(a)["model"], load_checkpoint(b)["model"]
+    return ma.keys() == mb.keys() and all(torch.equal(ma[k], mb[k]) for k in ma)
+
+
+def test_defaults_follow_the_paper():
+    c = TrainConfig()
+    assert (c.num_events, c.crop, c.num_bins, c.lambda_smooth) == (30000, (256, 256), 9, 1.0)
+    assert (c.lr, c.batch_size, c.width) == (1e-5, 8, "quarter")
+
+
+def test_straight_run_logs_every_term(straight):
+    summary, run = straight
+    assert summary["steps"] == 6 and len(summary["losses"]) == 6
+    rows = _rows(run / "metrics.csv")
+    header = rows[0]
+    for key in ("step", "epoch", "lr", "loss", "timestamp", "smooth", "timestamp_0", "smooth_3"):
+        assert key in header
+    assert [int(r[0]) for r in rows[1:]] == [1, 2, 3, 4, 5, 6]
+    assert [float(r[3]) for r in rows[1:]] == summary["losses"]
+    epochs = [int(r[1]) for r in rows[1:]]
+    lrs = [float(r[2]) for r in rows[1:]]
+    assert epochs == [0] * 5 + [1] and lrs == [1e-3] * 5 + [5e-4]
+    ckpt = load_checkpoint(run / "checkpoint.pt")
+    assert (ckpt["step"], ckpt["epoch"], ckpt["position"]) == (6, 1, 1)
+    assert {"python", "numpy", "torch"} <= set(ckpt["rng"])
+
+
+def test_resume_matches_an_uninterrupted_run(straight, sim_file, tmp_path):
+    summary, run = straight
+    first = train(dataclasses.replace(CFG, steps=3), sim_file, tmp_path, progress=False)
+    second = train(CFG, sim_file, tmp_path, resume=True, progress=False)
+    assert second["start_step"] == 3
+    assert first["losses"] + second["losses"] == summary["losses"]
+    assert _same_weights(run / "checkpoint.pt", tmp_path / "checkpoint.pt")
+    assert _rows(tmp_path / "metrics.csv") == _rows(run / "metrics.csv")
+    oa = load_checkpoint(run / "checkpoint.pt")["optimizer"]["state"]
+    ob = load_checkpoint(tmp_path / "checkpoint.pt")["optimizer"]["state"]
+    assert all(torch.equal(oa[k]["exp_avg_sq"], ob[k]["exp_avg_sq"]) for k in oa)
+
+
+def test_nan_stops_keeps_last_good_checkpoint_and_resume_recovers(straight, sim_file, tmp_path, monkeypatch):
+    summary, run = straight
+    real = train_mod._loss_fn
+    calls = {"n": 0}
+
+    def poisoned(flows, batch, config):
+        calls["n"] += 1
+        out = real(flows, batch, config)
+        if calls["n"] == 5:
+            out["loss"] = out["loss"] * float("nan")
+        return out
+
+    monkeypatch.setattr(train_mod, "_loss_fn", poisoned)
+    with pytest.raises(TrainingError, match=r"step 5: the loss is nan.*last good checkpoint is kept.*step 3"):
+        train(CFG, sim_file, tmp_path, progress=False)
+    assert load_checkpoint(tmp_path / "checkpoint.pt")["step"] == 3
+    assert len(_rows(tmp_path / "metrics.csv")) == 1 + 4  # steps 1..4 logged before the stop
+    monkeypatch.setattr(train_mod, "_loss_fn", real)
+    resumed = train(CFG, sim_file, tmp_path, resume=True, progress=False)  # as after a kill at step 4
+    assert resumed["losses"] == summary["losses"][3:]
+    assert _rows(tmp_path / "metrics.csv") == _rows(run / "metrics.csv")
+    assert _same_weights(run / "checkpoint.pt", tmp_path / "checkpoint.pt")
+
+
+def test_refuses_other_architecture_config_and_overwrite(straight, sim_file):
+    _, run = straight
+    with pytest.raises(CheckpointError, match="another architecture"):
+        train(dataclasses.replace(CFG, width="half"), sim_file, run, resume=True, progress=False)
+    with pytest.raises(CheckpointError, match=r"another config \(lr: checkpoint 0.001, now 0.01"):
+        train(dataclasses.replace(CFG, lr=1e-2), sim_file, run, resume=True, progress=False)
+    with pytest.raises(FileExistsError, match="already holds a checkpoint"):
+        train(CFG, sim_file, run, progress=False)
+    # nothing of the run was touched
+    assert load_checkpoint(run / "checkpoint.pt")["step"] == 6
+    assert len(_rows(run / "metrics.csv")) == 7
+
+
+def test_resume_without_checkpoint_and_bad_files(sim_file, tmp_path):
+    with pytest.raises(CheckpointError, match="does not exist"):
+        train(CFG, sim_file, tmp_path / "empty", resume=True, progress=False)
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="cannot read"):
+        load_checkpoint(junk)
+    torch.save({"weights": 1}, tmp_path / "other.pt")
+    with pytest.raises(CheckpointError, match="not a cmax flow-network checkpoint"):
+        load_checkpoint(tmp_path / "other.pt")
+    with pytest.raises(ValueError, match="fewer than one batch"):
+        train(dataclasses.replace(CFG, num_events=3000, batch_size=4), sim_file, tmp_path / "r", progress=False)
+
+
+def test_config_from_toml(tmp_path):
+    path = tmp_path / "cfg.toml"
+    path.write_text('[train]\nnum_events = 600\ncrop = [32, 64]\nwidth = "half"\nlr = 2e-4\n')
+    c = TrainConfig.from_toml(path)
+    assert (c.num_events, c.crop, c.width, c.lr, c.num_bins) == (600, (32, 64), "half", 2e-4, 9)
+    assert TrainConfig.from_dict(c.to_dict()) == c
+    path.write_text("num_events = 600\nbatch_sise = 4\n")
+    with pytest.raises(ValueError, match=r"unknown TrainConfig field\(s\) \['batch_sise'\]"):
+        TrainConfig.from_toml(path)
+    path.write_text("crop = [30, 64]\n")
+    with pytest.raises(ValueError, match="multiples of 16"):
+        TrainConfig.from_toml(path)
+    path.write_text("lr = [\n")
+    with pytest.raises(ValueError, match="not valid TOML"):
+        TrainConfig.from_toml(path)
+    with pytest.raises(ValueError, match="width"):
+        TrainConfig(width="huge")
+
+
+def test_torn_metrics_row_and_disk_full_keep_the_run_consistent(straight, sim_file, tmp_path, monkeypatch):
+    _, run = straight
+    copy = tmp_path / "run"
+    shutil.copytree(run, copy)
+    with open(copy / "metrics.csv", "a") as fh:
+        fh.write("7,1,0.0005,2.")  # a row torn by a kill
+    train(CFG, sim_file, copy, resume=True, progress=False)  # nothing left to do; the log is repaired
+    assert _rows(copy / "metrics.csv") == _rows(run / "metrics.csv")
+
+    def disk_full(obj, f, *args, **kwargs):
+        with open(f, "wb") as fh:
+            fh.write(b"partial")
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(train_mod.torch, "save", disk_full)
+    with pytest.raises(OSError, match="No space left"):
+        train(dataclasses.replace(CFG, steps=7), sim_file, copy, resume=True, progress=False)
+    monkeypatch.undo()
+    assert load_checkpoint(copy / "checkpoint.pt")["step"] == 6  # the previous checkpoint survives
+    assert _same_weights(run / "checkpoint.pt", copy / "checkpoint.pt")
+    assert sorted(p.name for p in copy.iterdir()) == ["checkpoint.pt", "config.json", "metrics.csv"]
+
+
+def test_validation_aee_after_every_checkpoint(sim_file, tmp_path):
+    gt = sim_file.with_name(sim_file.name.replace("_data.hdf5", "_gt.hdf5"))
+    cfg = dataclasses.replace(CFG, steps=2, checkpoint_every=1, val_data=str(sim_file), val_gt=str(gt),
+                              val_num_events=500)
+    s = train(cfg, sim_file, tmp_path, progress=False)
+    assert [v["step"] for v in s["validation"]] == [1, 2]
+    assert all(v["aee"] > 0 and v["n_windows"] > 0 for v in s["validation"])
+    with open(tmp_path / "validation.csv", newline="") as fh:
+        rows = list(csv.reader(fh))
+    assert rows[0] == ["step", "aee", "outlier_pct", "n_windows"] and [r[0] for r in rows[1:]] == ["1", "2"]
+    again = train(dataclasses.replace(cfg, steps=3), sim_file, tmp_path, resume=True, progress=False)
+    assert [v["step"] for v in again["validation"]] == [3]
+    with open(tmp_path / "validation.csv", newline="") as fh:
+        assert [r[0] for r in csv.reader(fh)][1:] == ["1", "2", "3"]
+    with pytest.raises(ValueError, match="val_data and val_gt go together"):
+        dataclasses.replace(CFG, val_data=str(sim_file))
+
+
+def test_dataloader_workers_and_progress_bar_give_the_same_run(straight, sim_file, tmp_path, capsys):
+    summary, _ = straight
+    s = train(dataclasses.replace(CFG, num_workers=2), sim_file, tmp_path, progress=True)
+    assert s["losses"] == summary["losses"]
+    assert "train" in capsys.readouterr().err  # the tqdm bar

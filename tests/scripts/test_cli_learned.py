@@ -1,0 +1,75 @@
+"""``cmax train`` and ``cmax predict``: end to end on a tiny simulated file, resume, bad input."""
+
+from __future__ import annotations
+
+import csv
+
+import pytest
+
+from cmax.result_file import read_result
+from eval.simulator import simulate
+from learned.train import load_checkpoint
+from scripts.cli import main
+
+TOML = """[train]
+num_events = 600
+crop = [32, 64]
+num_bins = 5
+batch_size = 2
+steps = 2
+checkpoint_every = 1
+"""
+
+
+def cli(capsys, *argv):
+    rc = main([str(a) for a in argv])
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+@pytest.fixture(scope="module")
+def sim(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim")
+    return simulate("indoor_flying", out, duration_s=0.2, seed=0, progress=False, camera_scale=0.25)
+
+
+def test_train_resume_predict(sim, tmp_path, capsys):
+    cfg = tmp_path / "cfg.toml"
+    cfg.write_text(TOML)
+    run = tmp_path / "run"
+    rc, out, err = cli(capsys, "train", "--data", sim["data"], "--out", run, "--config", cfg, "--no-progress")
+    assert rc == 0, err
+    assert "steps 0 -> 2" in out and load_checkpoint(run / "checkpoint.pt")["step"] == 2
+    rc, out, err = cli(capsys, "train", "--data", sim["data"], "--out", run, "--config", cfg, "--no-progress")
+    assert rc == 2 and "already holds a checkpoint" in err and "--resume" in err
+    # resume without --config: the run's own config.json, more steps
+    rc, out, err = cli(capsys, "train", "--data", sim["data"], "--out", run, "--resume", "--steps", 3,
+                       "--no-progress")
+    assert rc == 0, err
+    assert "steps 2 -> 3" in out
+    with open(run / "metrics.csv", newline="") as fh:
+        assert [r[0] for r in csv.reader(fh)][1:] == ["1", "2", "3"]
+    pred = tmp_path / "pred.h5"
+    rc, out, err = cli(capsys, "predict", "--checkpoint", run / "checkpoint.pt", "--data", sim["data"], "--dt", 1,
+                       "--out", pred, "--no-progress")
+    assert rc == 0, err
+    r = read_result(pred)
+    assert f"{len(r)} windows" in out and r.flow_px_per_s.shape[1:] == (2, 65, 86)
+
+
+def test_bad_input(sim, tmp_path, capsys):
+    cfg = tmp_path / "cfg.toml"
+    cfg.write_text("num_event = 5\n")
+    rc, _, err = cli(capsys, "train", "--data", sim["data"], "--out", tmp_path / "r", "--config", cfg,
+                     "--no-progress")
+    assert rc == 2 and "unknown TrainConfig field" in err
+    rc, _, err = cli(capsys, "train", "--data", sim["data"], "--out", tmp_path / "r2", "--resume", "--no-progress")
+    assert rc == 2 and "cannot resume" in err
+    rc, _, err = cli(capsys, "train", "--data", tmp_path / "missing.hdf5", "--out", tmp_path / "r3", "--steps", 1,
+                     "--no-progress")
+    assert rc == 2 and "no such file" in err
+    junk = tmp_path / "c.pt"
+    junk.write_text("x")
+    rc, _, err = cli(capsys, "predict", "--checkpoint", junk, "--data", sim["data"], "--dt", 4, "--out",
+                     tmp_path / "p.h5", "--no-progress")
+    assert rc == 2 and "cannot read as a torch checkpoint" in err
