@@ -17,11 +17,12 @@ import statistics
 import time
 
 import _timing  # noqa: I001  (first: pins the BLAS pools before numpy loads)
+from bench_solver import loss_eval_cost
 
 from cmax.camera import PinholeCamera
 from cmax.egomotion import EgomotionSolver, RotationSolver
 from cmax.events import from_mvsec
-from cmax.patch_flow import PatchFlowSolver
+from cmax.patch_flow import PatchFlowConfig, PatchFlowSolver
 from cmax.synthetic import make_window
 
 __all__ = ["main", "windows"]
@@ -46,14 +47,15 @@ def windows(quick: bool):
     return out, camera
 
 
-def _cpu(fn, repeats: int) -> float:
-    fn()  # warm-up (compilation)
+def _cpu(fn, repeats: int) -> tuple[float, object]:
+    """(median CPU seconds of ``repeats`` calls after a warm-up call, the last call's result)."""
+    out = fn()  # warm-up (compilation)
     times = []
     for _ in range(repeats):
         t = time.process_time()
-        fn()
+        out = fn()
         times.append(time.process_time() - t)
-    return statistics.median(times)
+    return statistics.median(times), out
 
 
 def main(argv=None) -> int:
@@ -67,15 +69,23 @@ def main(argv=None) -> int:
                "patch flow": PatchFlowSolver((H, W))}
     print(_timing.machine_line())
     print()
-    print("| window | events | rotation ms | 6-DoF ms | patch flow ms | rotation / patch | 6-DoF / patch |")
-    print("|---|---|---|---|---|---|---|")
+    print("| window | events | rotation ms | 6-DoF ms | patch flow ms | rotation / patch | 6-DoF / patch | "
+          "loss+grad ms | rotation / loss+grad | 6-DoF / loss+grad |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for name, ev, t0, t1 in wins:
-        ms = {k: 1e3 * _cpu(lambda s=s, ev=ev, t0=t0, t1=t1: s.solve(ev, t0, t1), repeats)
-              for k, s in solvers.items()}
+        ms, res = {}, {}
+        for k, s in solvers.items():
+            sec, res[k] = _cpu(lambda s=s, ev=ev, t0=t0, t1=t1: s.solve(ev, t0, t1), repeats)
+            ms[k] = 1e3 * sec
+        # same-run reference: one full-resolution loss + gradient of the window at the patch-flow solution
+        ref = 1e3 * loss_eval_cost(PatchFlowConfig(), ev, t0, t1, res["patch flow"].flow_px_per_s, 3)
         print(f"| {name} | {len(ev)} | {ms['rotation']:.1f} | {ms['6-DoF']:.1f} | {ms['patch flow']:.1f} | "
-              f"{ms['rotation'] / ms['patch flow']:.2f} | {ms['6-DoF'] / ms['patch flow']:.2f} |")
+              f"{ms['rotation'] / ms['patch flow']:.2f} | {ms['6-DoF'] / ms['patch flow']:.2f} | {ref:.2f} | "
+              f"{ms['rotation'] / ref:.1f} | {ms['6-DoF'] / ref:.0f} |")
     print()
-    print("Targets: rotation <= 10 ms, 6-DoF <= 50 ms (one thread, 30k events).")
+    print("Targets: rotation <= 10 ms, 6-DoF <= 50 ms (one thread, 30k events). 'loss+grad': one full-resolution "
+          "timestamp loss + gradient of the window (the patch-flow solver's canvas, at its solution), measured in "
+          "the same run: the ratios to it are the figures least sensitive to a busy machine.")
     return 0
 
 

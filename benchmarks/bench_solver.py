@@ -1,8 +1,10 @@
 """Speed of the per-patch flow solver on 30,000-event windows (346 x 260, 16 px patches), one thread.
 
-Usage: ``python benchmarks/bench_solver.py [--quick]``. Targets (issue 2, sec. 4): median <= 30 ms per
-window one thread (must: <= 100 ms). For scale: a published model-based implementation takes about
-37 s per such window on this machine (the figure quoted in the issue; not re-measured here).
+Usage: ``python benchmarks/bench_solver.py [--quick]``; ``--accuracy [--seeds ...]`` prints the relative
+AEE per synthetic scene and seed instead (the figures behind the accuracy table of the README).
+Targets (issue 2, sec. 4): median <= 30 ms per window one thread (must: <= 100 ms). For scale: a
+published model-based implementation takes about 37 s per such window on this machine (the figure
+quoted in the issue; not re-measured here).
 
 Windows (all deterministic): synthetic scenes from ``cmax.synthetic.make_window`` (translation,
 piecewise, rotation, object over background: seeds 0 and 1; static: seed 0), 30,000 events each; the
@@ -13,8 +15,10 @@ Per window: process CPU time of ``PatchFlowSolver.solve`` (the solver reused, as
 one warm-up solve compiles the kernels first); the solver's count of evaluations (``FlowResult``:
 loss evaluations plus per-patch scorings); the cost of one full-resolution loss + gradient on that
 window (the solver's canvas, reference times, eps and dither, at the solved flow); and, from one more,
-instrumented solve (``TimestampLoss.__call__`` wrapped with a CPU-time counter; not part of the timed
-solves), the number of loss calls and the share of the solve spent inside them.
+instrumented solve (``TimestampLoss.__call__`` and ``TimestampLoss.linear_field`` wrapped with a
+CPU-time counter; not part of the timed solves), the number of loss calls and the share of the solve
+spent inside them. The summary also gives the solve time in units of that window's full-resolution
+loss + gradient (measured in the same run: the figure least sensitive to a busy machine).
 """
 
 from __future__ import annotations
@@ -32,7 +36,7 @@ from cmax.loss_kernels import TimestampLoss
 from cmax.patch_flow import PatchFlowConfig, PatchFlowSolver
 from cmax.synthetic import make_window
 
-__all__ = ["loss_eval_cost", "main", "windows"]
+__all__ = ["accuracy", "loss_eval_cost", "main", "relative_aee", "windows"]
 
 H, W = _timing.SENSOR
 N = 30_000
@@ -82,36 +86,75 @@ def loss_eval_cost(config: PatchFlowConfig, events: Events, t0_s: float, t1_s: f
 
 
 class _LossMeter:
-    """Context manager counting ``TimestampLoss.__call__`` calls and their CPU seconds (all instances)."""
+    """Context manager counting ``TimestampLoss`` calls (``__call__`` and the fused ``linear_field``) and their
+    CPU seconds (all instances)."""
 
     def __enter__(self) -> _LossMeter:
         self.calls = 0
         self.seconds = 0.0
-        self._orig = TimestampLoss.__call__
-        orig = self._orig
+        self._orig = {name: getattr(TimestampLoss, name) for name in ("__call__", "linear_field")}
         meter = self
 
-        def timed(loss_self, *args, **kwargs):
-            c0 = time.process_time()
-            try:
-                return orig(loss_self, *args, **kwargs)
-            finally:
-                meter.seconds += time.process_time() - c0
-                meter.calls += 1
+        def timed(orig):
+            def call(loss_self, *args, **kwargs):
+                c0 = time.process_time()
+                try:
+                    return orig(loss_self, *args, **kwargs)
+                finally:
+                    meter.seconds += time.process_time() - c0
+                    meter.calls += 1
 
-        TimestampLoss.__call__ = timed
+            return call
+
+        for name, orig in self._orig.items():
+            setattr(TimestampLoss, name, timed(orig))
         return self
 
     def __exit__(self, *exc) -> None:
-        TimestampLoss.__call__ = self._orig
+        for name, orig in self._orig.items():
+            setattr(TimestampLoss, name, orig)
+
+
+def relative_aee(flow_px_per_s: np.ndarray, gt_px_per_s: np.ndarray) -> float:
+    """Mean endpoint error at pixels with events over the mean GT flow magnitude (tests/cmax's measure);
+    for a static scene (zero GT) the largest flow magnitude instead."""
+    m = np.isfinite(gt_px_per_s[0])
+    mean = float(np.linalg.norm(gt_px_per_s, axis=0)[m].mean())
+    if not mean > 0:
+        return float(np.abs(flow_px_per_s).max())
+    return float(np.linalg.norm(flow_px_per_s - gt_px_per_s, axis=0)[m].mean() / mean)
+
+
+def accuracy(seeds: list[int]) -> None:
+    """Print the relative AEE (%) of the default solver per synthetic scene and seed, and the means."""
+    solver = PatchFlowSolver((H, W), PatchFlowConfig())
+    scenes = ("translation", "piecewise", "rotation", "object", "static")
+    rows = []
+    for scene in scenes:
+        errs = []
+        for seed in seeds:
+            win = make_window(scene, (H, W), max_events=N, seed=seed)
+            res = solver.solve(win.events, win.t0_s, win.t1_s)
+            e = relative_aee(res.flow_px_per_s, win.flow_px_per_s)
+            errs.append(e if scene == "static" else 100.0 * e)
+        rows.append([scene] + [f"{e:.1f}" for e in errs] + [f"{np.mean(errs):.2f}"])
+    print("PatchFlowSolver accuracy: relative AEE (%) of make_window(scene, (260, 346), max_events=30000, seed) "
+          "(static: the largest |flow| in px/s)")
+    _timing.print_table(["scene"] + [f"seed {s}" for s in seeds] + ["mean"], rows)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer windows and rounds (a smoke run)")
     ap.add_argument("--repeats", type=int, default=3, help="solves per window (median taken)")
+    ap.add_argument("--accuracy", action="store_true",
+                    help="instead of timing: the relative AEE per synthetic scene and seed (--seeds)")
+    ap.add_argument("--seeds", type=int, nargs="+", default=list(range(8)), help="seeds of --accuracy")
     args = ap.parse_args()
     _timing.one_thread()
+    if args.accuracy:
+        accuracy(args.seeds)
+        return
     config = PatchFlowConfig()
     solver = PatchFlowSolver((H, W), config)
     real = _timing.real_events()
@@ -121,6 +164,7 @@ def main() -> None:
     solver.solve(ev0, t00, t10)  # warm-up: numba compilation / cache load
     rows = []
     per_group: dict[str, list[float]] = {}
+    units: dict[str, list[float]] = {}  # solve time / one full-resolution loss + gradient (same run)
     for group, name, ev, t0, t1 in wins:
         times = []
         for _ in range(repeats):
@@ -137,6 +181,8 @@ def main() -> None:
         eval_ms = (f"{loss_eval_cost(config, ev, t0, t1, res.flow_px_per_s, 3) * 1e3:.3f}"
                    if res.status == "ok" else "-")
         per_group.setdefault(group, []).append(solve_s)
+        if res.status == "ok":
+            units.setdefault(group, []).append(solve_s / (float(eval_ms) * 1e-3))
         rows.append([name, f"{len(ev):,}", f"{solve_s * 1e3:.1f}", str(evals), str(res.iterations), eval_ms,
                      calls, share, f"{res.loss_before:.4g} -> {res.loss_after:.4g}", res.status])
     print(f"PatchFlowSolver.solve, {W} x {H}, {config.patch_size} px patches ({config.model}), one thread; "
@@ -147,11 +193,16 @@ def main() -> None:
     summary = []
     for group, ts in per_group.items():
         med, worst = statistics.median(ts), max(ts)
+        u = units.get(group, [])
         summary.append([group, str(len(ts)), f"{med * 1e3:.1f}", f"{worst * 1e3:.1f}",
+                        f"{statistics.median(u):.0f}" if u else "-",
                         f"{PUBLISHED_S / med:,.0f}x", "yes" if med <= 0.030 else "no",
                         "yes" if med <= 0.100 else "no"])
-    _timing.print_table(["windows", "count", "median ms", "max ms", f"vs published {PUBLISHED_S:.0f} s",
-                         "median <= 30 ms", "median <= 100 ms"], summary, title="Summary")
+    _timing.print_table(["windows", "count", "median ms", "max ms", "median solve / loss+grad",
+                         f"vs published {PUBLISHED_S:.0f} s", "median <= 30 ms", "median <= 100 ms"], summary,
+                        title="Summary")
+    print("\n'solve / loss+grad': the solve's CPU time in units of one full-resolution loss + gradient of the same "
+          "window, measured in the same run (robust to the machine's load)")
     print(f"\ntargets: median <= 30 ms (must <= 100 ms) one thread; published model-based implementation: "
           f"about {PUBLISHED_S:.0f} s per 30k-event window")
 

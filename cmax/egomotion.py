@@ -17,7 +17,9 @@ Rotation (:class:`RotationSolver`):
 1. a discrete search over a grid of angular velocities (pitch/yaw within +-``search_range_px`` pixels
    per window at the image centre, roll within the same at the image corners), scored on a
    downscaled canvas (:func:`cmax.patch_scores.patch_scores`, one patch);
-2. L-BFGS from the best candidate on coarse-to-fine levels (``level_scales``).
+2. L-BFGS from the best candidate on coarse-to-fine levels (``level_scales``), each evaluation one
+   fused kernel call (:meth:`cmax.loss_kernels.TimestampLoss.linear_field`: flow, loss and chain rule
+   onto ``w``).
 3. A solution lowering the loss by less than ``min_improvement`` (relative to zero motion) is
    reported as ``no_motion`` with zero velocity (the camera barely moves; flagged, not diverged).
 
@@ -25,7 +27,8 @@ Rigid motion (:class:`EgomotionSolver`): the rotation first; then a plane sweep 
 ``num_directions`` translation directions with each of a set of inverse depths, scored per depth patch)
 picks the starting direction and the per-patch inverse depths; L-BFGS then refines ``w``, ``v`` and the
 inverse depths ``rho >= 0`` (bilinear between patch centres, Charbonnier smoothness between
-neighbouring patches) jointly, coarse to fine.
+neighbouring patches) jointly, coarse to fine, each evaluation one fused kernel call
+(:meth:`cmax.motion_models.RigidField.timestamp_loss`).
 
 **Monocular scale convention:** ``|v| = 1`` (a unit vector: only the direction is observable); the
 inverse depth is then in units of 1 / (distance travelled per second), i.e. ``rho_true |v_true|``,
@@ -43,10 +46,10 @@ from scipy.optimize import minimize
 
 from .camera import PinholeCamera
 from .events import Events
-from .motion_models import RigidField, RotationField, rigid_flow_dense
+from .motion_models import DenseRigidBasis, RigidField, RotationField, rotation_basis
 from .patch_flow import PatchFlowConfig, PatchFlowSolver, _blas_controller
 from .patch_model import PatchGrid
-from .patch_scores import patch_scores
+from .patch_scores import affine_patch_scores, patch_scores
 from .smoothness import charbonnier_smoothness
 
 __all__ = ["EgomotionConfig", "EgomotionResult", "EgomotionSolver", "RotationSolver", "solve_egomotion",
@@ -64,7 +67,8 @@ class EgomotionConfig:
         (``search_steps`` per pitch/yaw axis, ``roll_steps`` for roll; < 2 disables the search).
     min_events: fewer events -> ``too_few_events``. min_improvement: relative loss decrease below which
         a window is ``no_motion``. score_max_events: events (stride subsample, 0 = all) of the
-        full-resolution ``loss_before`` / ``loss_after``.
+        full-resolution ``loss_before`` / ``loss_after`` (the same as the last rotation level's by default,
+        which then shares its canvas coordinates and normalisation).
     depth_patch_sizes: inverse-depth grids of the rigid solve, coarse to fine (pixels; bilinear model).
     rigid_scales / rigid_max_events / rigid_max_iter: the rigid solve's levels (one per depth grid);
         rigid_ftol: their L-BFGS tolerance (the depths converge slowly; measured on synthetic scenes).
@@ -76,7 +80,10 @@ class EgomotionConfig:
     rigid_starts: the best sweep candidates each solved on the first depth level; the lowest objective
         goes on to the finer levels. The sweep tries each direction with the rotation solve's ``w`` and
         with ``w - rho (-d_y, d_x, 0)`` (the rotation that the translation ``d`` at inverse depth ``rho``
-        mimics at the image centre taken off).
+        mimics at the image centre taken off). One start (the default since the speed work; three before)
+        and a sweep on a quarter-scale canvas with 3,000 events (half scale, 10,000 before) gave the
+        same spread of answers on the synthetic box scene of ``tests/cmax/test_egomotion.py`` over five
+        dither seeds and the same ARPE on simulated windows, at a third of the time.
     """
 
     eps: float = 0.05
@@ -84,29 +91,29 @@ class EgomotionConfig:
     dither: float = 0.7
     dither_seed: int = 0
     tau_refs: tuple[float, ...] = (0.0, 1.0)
-    level_scales: tuple[float, ...] = (0.25, 0.5, 1.0)
-    level_max_events: tuple[int, ...] = (3000, 6000, 12000)
-    max_iter: tuple[int, ...] = (30, 20, 10)
+    level_scales: tuple[float, ...] = (0.25, 1.0)
+    level_max_events: tuple[int, ...] = (3000, 8000)
+    max_iter: tuple[int, ...] = (30, 8)
     ftol: float = 1e-5
     search_range_px: float = 24.0
-    search_steps: int = 7
+    search_steps: int = 5
     roll_steps: int = 3
-    search_max_events: int = 2000
+    search_max_events: int = 1000
     search_scale: float = 0.25
     min_events: int = 100
     min_improvement: float = 0.02
-    score_max_events: int = 12000
+    score_max_events: int = 8000
     depth_patch_sizes: tuple[int, ...] = (64, 32)
     rigid_scales: tuple[float, ...] = (0.5, 1.0)
     rigid_max_events: tuple[int, ...] = (10000, 0)
     rigid_max_iter: tuple[int, ...] = (100, 60)
     rigid_ftol: float = 1e-9
     num_directions: int = 26
-    rigid_starts: int = 3
+    rigid_starts: int = 1
     sweep_flows_px: tuple[float, ...] = (0.0, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0)
     sweep_min_events: int = 30
-    sweep_scale: float = 0.5
-    sweep_max_events: int = 10000
+    sweep_scale: float = 0.25
+    sweep_max_events: int = 3000
     depth_smooth_weight: float = 0.003
     depth_smooth_eps: float = 0.05
 
@@ -199,6 +206,7 @@ class _Window:
     tau: np.ndarray
     pol: np.ndarray
     duration: float
+    cache: dict = field(default_factory=dict)  # canvas coordinates and normalisation per (scale, subsample)
 
 
 class RotationSolver:
@@ -215,6 +223,13 @@ class RotationSolver:
         c = config
         self._levels = PatchFlowSolver(self.shape, PatchFlowConfig(
             eps=c.eps, canvas_margin_px=c.canvas_margin_px, tau_refs=c.tau_refs, search_range_px=0.0))
+        self._dense_basis: DenseRigidBasis | None = None
+
+    def _dense(self) -> DenseRigidBasis:
+        """The per-pixel motion bases of the camera (the dense output flow), computed once."""
+        if self._dense_basis is None:
+            self._dense_basis = DenseRigidBasis(self.camera)
+        return self._dense_basis
 
     # -- shared helpers ------------------------------------------------------------------------------
     def _level(self, win: _Window, grid: PatchGrid, scale: float, max_events: int):
@@ -222,7 +237,9 @@ class RotationSolver:
         coordinates of its events."""
         n = win.x.shape[0]
         stride = max(1, int(np.ceil(n / max_events))) if max_events else 1
-        level = self._levels._make_level(grid, scale, win.x, win.y, win.tau, win.pol, max_events or None)
+        # levels of one window on one canvas with one subsample share coordinates and normalisation
+        level = self._levels._make_level(grid, scale, win.x, win.y, win.tau, win.pol, max_events or None,
+                                         win.cache, (scale, stride))
         return level, win.x[::stride], win.y[::stride]
 
     def _prepare(self, events: Events, t0_s: float, t1_s: float) -> _Window | str:
@@ -279,18 +296,25 @@ class RotationSolver:
         return cands[int(np.argmin(scores))]
 
     def _rotation_levels(self, win: _Window, omega: np.ndarray, counter) -> tuple[np.ndarray, int]:
+        """L-BFGS-B on each level, coarse to fine, from ``omega`` (rad per window), one fused kernel call
+        per evaluation."""
         c = self.config
         grid = PatchGrid(self.shape, float(max(self.shape)), "constant")
         bounds = self._omega_bounds()
         its = 0
         for scale, cap, iters in zip(c.level_scales, c.level_max_events, c.max_iter, strict=True):
             level, xs, ys = self._level(win, grid, scale, cap)
-            field = RotationField(self.camera, xs, ys)
+            bu, bv = rotation_basis(self.camera, xs, ys)
+            # the flow is linear in w: flow, loss and chain rule in one kernel call
+            wu = np.ascontiguousarray(bu * level.scale)
+            wv = np.ascontiguousarray(bv * level.scale)
+            idx = np.ascontiguousarray(np.broadcast_to(np.arange(3), bu.shape))
 
-            def fun(theta, level=level, field=field):
+            def fun(theta, level=level, wu=wu, wv=wv, idx=idx):
                 counter[0] += 1
-                value, gu, gv = level.time_loss(*field.flow(theta))
-                return value, field.vjp(gu, gv)
+                value, grad = level.loss.linear_field(level.x, level.y, level.tau, level.pol, idx, wu, idx, wv,
+                                                      theta)
+                return value / level.z, grad / level.z
 
             res = minimize(fun, np.clip(omega, [b[0] for b in bounds], [b[1] for b in bounds]), jac=True,
                            method="L-BFGS-B", bounds=bounds,
@@ -303,7 +327,13 @@ class RotationSolver:
         ``score_max_events`` events (stride subsample), the score of ``loss_before`` / ``loss_after``."""
         grid = PatchGrid(self.shape, float(max(self.shape)), "constant")
         level, xs, ys = self._level(win, grid, 1.0, self.config.score_max_events)
-        return (lambda u, v: float(level.time_loss(u, v, grad=False))), xs, ys
+
+        def loss(u, v):
+            if not (np.any(u) or np.any(v)):
+                return float(level.zero_loss)  # measured when the level was made
+            return float(level.time_loss(u, v, grad=False))
+
+        return loss, xs, ys
 
     # -- public --------------------------------------------------------------------------------------
     def solve(self, events: Events, t0_s: float, t1_s: float) -> EgomotionResult:
@@ -326,7 +356,7 @@ class RotationSolver:
         if not after < before * (1.0 - self.config.min_improvement):
             omega, after, status = np.zeros(3), before, "no_motion"
         w_s = omega / win.duration
-        flow = rigid_flow_dense(self.camera, w_s).astype(np.float32)
+        flow = self._dense().flow(w_s).astype(np.float32)
         return EgomotionResult(float(t0_s), float(t1_s), flow, w_s, np.full(3, np.nan), None, before, after, its,
                                counter[0], time.perf_counter() - start, status, len(events))
 
@@ -373,14 +403,12 @@ class EgomotionSolver(RotationSolver):
         comp = alpha[:, None] * np.stack([-dirs[:, 1], dirs[:, 0], np.zeros(dirs.shape[0])], axis=1)  # (D, 3)
         tu = dirs @ field.au.T - comp @ field.bu.T  # (D, N)
         tv = dirs @ field.av.T - comp @ field.bv.T
-        u = (ru[None, None] + rhos[None, :, None] * tu[:, None]).reshape(-1, xs.shape[0]) * level.scale
-        v = (rv[None, None] + rhos[None, :, None] * tv[:, None]).reshape(-1, xs.shape[0]) * level.scale
         owner = field.idx[np.arange(xs.shape[0]), np.argmax(field.wts, axis=1)]
         npatch = field.num_patches
-        scores = patch_scores(level.x, level.y, level.tau, level.pol, u, v, owner, npatch,
-                              (level.loss.height, level.loss.width), c.eps)
-        counter[0] += u.shape[0]
-        scores = scores.reshape(dirs.shape[0], rhos.size, npatch)
+        # every (direction, inverse depth) field (ru + rho tu) * scale, scored in one kernel call
+        scores = affine_patch_scores(level.x, level.y, level.tau, level.pol, ru, rv, tu, tv, rhos, level.scale,
+                                     owner, npatch, (level.loss.height, level.loss.width), c.eps)
+        counter[0] += dirs.shape[0] * rhos.size
         best = scores.min(axis=1).sum(axis=1)
         counts = np.bincount(owner, minlength=npatch)
         good = counts >= c.sweep_min_events
@@ -422,8 +450,11 @@ class EgomotionSolver(RotationSolver):
                 w, mm, r = theta[:3] / fscale, theta[3:6], theta[6:] / fscale
                 norm = float(np.linalg.norm(mm))
                 vel = mm / norm
-                value, gu, gv = level.time_loss(*field.flow(w, vel, r))
-                gw, gvel, gr = field.vjp(gu, gv)
+                # flow, loss and chain rule in one kernel call
+                value, gw, gvel, gr = field.timestamp_loss(level.loss, level.x, level.y, level.tau, level.pol, w,
+                                                           vel, r, level.scale)
+                value /= level.z
+                gw, gvel, gr = gw / level.z, gvel / level.z, gr / level.z
                 gm = (gvel - vel * float(vel @ gvel)) / norm
                 grad = np.concatenate([gw / fscale, gm, gr.ravel() / fscale])
                 if c.depth_smooth_weight > 0 and npatch > 1:
@@ -455,8 +486,7 @@ class EgomotionSolver(RotationSolver):
             return self._flagged(win, len(events), start, t0_s, t1_s)
         counter = [0]
         omega, its = self._solve_rotation(win, counter)
-        out = self._solve_rigid(win, omega, counter)
-        omega, vel, rho, grid, its2 = out[:5]
+        omega, vel, rho, grid, its2 = self._solve_rigid(win, omega, counter)[:5]
         full, xs, ys = self._full_loss(win)
         zero = np.zeros(xs.shape[0])
         before = full(zero, zero)
@@ -469,7 +499,7 @@ class EgomotionSolver(RotationSolver):
         w_s = omega / win.duration
         # |v| = 1 per second: the per-window inverse depth rho (|v| = 1 per window) times 1 / duration
         rho_s = dense_rho / win.duration
-        flow = rigid_flow_dense(self.camera, w_s, vel, rho_s).astype(np.float32)
+        flow = self._dense().flow(w_s, vel, rho_s).astype(np.float32)
         return EgomotionResult(float(t0_s), float(t1_s), flow, w_s, vel, rho_s.astype(np.float32), before, after,
                                its + its2, counter[0], time.perf_counter() - start, status, len(events))
 

@@ -22,8 +22,14 @@ the backward term has a degenerate minimum). The loss (eqs. 6-8) is
 
     L = sum_refs  sum_q (T_+(q)^2 + T_-(q)^2) / Z_ref,
 
-with ``Z_ref = 1`` or, with ``normalize=True``, the number of (pixel, polarity) cells that received
-weight at that reference (held constant in the gradient: it is piecewise constant).
+with ``Z_ref = 1`` (``normalize=False`` / ``"none"``) or, with ``normalize=True`` / ``"touched"``, the
+number of (pixel, polarity) cells that received weight at that reference (held constant in the
+gradient: it is piecewise constant), or, with ``normalize="soft"``, the soft cell count
+``Z_ref = sum_q S1(q) / (S1(q) + eps)`` (differentiable, and part of the gradient). The soft count
+removes the bias of the plain sum towards flows that touch few cells: on integer-coordinate events
+zero flow touches the fewest and is a local minimum of the unnormalised loss, which a network trained
+by gradient descent cannot leave; with the soft count, moving off zero flow lowers the loss and the
+path to the true flow descends (measured on simulated windows; learned/losses.py).
 
 The gradient is exact: with ``dL/dw_iq = (2 T_q / (S1_q + eps)) (tau_i - T_q) / Z`` and the bilinear
 weight's derivative, ``dL/du_i = (tau_ref - tau_i) dL/dx'_i``. At a pixel boundary the bilinear kernel
@@ -42,7 +48,9 @@ from numba import njit
 from . import _numba_setup  # noqa: F401  (threading layer before any kernel compiles)
 
 __all__ = [
+    "NORMALIZE_MODES",
     "TimestampLoss",
+    "normalize_mode",
     "sample",
     "splat",
     "splat_vjp",
@@ -188,15 +196,28 @@ def _ts_loss_kernel(x, y, tau, pol, u, v, tau_refs, height, width, eps, normaliz
         nt = _splat_pass(x, y, tau, pol, u, v, tr, height, width, s1, st, touched, qs, fxs, fys)
         # (c) per pixel: T, loss; keep (A, B) of dL/dw = A tau_i + B in the workspace
         lr = 0.0
+        zs = 0.0
+        if normalize == 2:  # soft count: Z = sum_q S1 / (S1 + eps), a differentiable cell count
+            for k in range(nt):
+                q = touched[k]
+                den = s1[q] + eps
+                tq = st[q] / den
+                lr += tq * tq
+                zs += s1[q] / den
         for k in range(nt):
             q = touched[k]
             den = s1[q] + eps
             tq = st[q] / den
-            lr += tq * tq
+            if normalize != 2:
+                lr += tq * tq
             a = 2.0 * tq / den
             s1[q] = a
-            st[q] = -a * tq
-        z = float(nt) if (normalize and nt > 0) else 1.0
+            # soft count: dZ/dS1 = eps / den^2, so B gains -(L / Z) dZ/dS1 (A and B are scaled by 1/Z below)
+            st[q] = -a * tq - (lr / zs) * eps / (den * den) if normalize == 2 else -a * tq
+        if normalize == 2:
+            z = zs if zs > 0.0 else 1.0
+        else:
+            z = float(nt) if (normalize == 1 and nt > 0) else 1.0
         counts[r] = nt
         losses[r] = lr / z
         total += lr / z
@@ -236,6 +257,67 @@ def _ts_loss_kernel(x, y, tau, pol, u, v, tau_refs, height, width, eps, normaliz
             q = touched[k]
             s1[q] = 0.0
             st[q] = 0.0
+    return total
+
+
+@njit(cache=True, error_model="numpy")
+def _linear_field_loss_kernel(x, y, tau, pol, iu, wu, iv, wv, v_offset, theta, tau_refs, height, width, eps,
+                              normalize, s1, st, touched, u, v, gu, gv, losses, counts, grad):
+    """The timestamp loss of a field linear in parameters ``theta`` (K,), with ``dL/dtheta``, in one call.
+
+    Per event ``u_i = sum_j wu[i, j] theta[iu[i, j]]``, ``v_i = sum_j wv[i, j] theta[iv[i, j] + v_offset]``; the loss
+    and ``dL/du, dL/dv`` are :func:`_ts_loss_kernel`'s (``u, v, gu, gv`` are (N,) scratch, overwritten);
+    ``grad`` (K,) receives the chain rule ``sum_i wu[i, j] dL/du_i`` (+ the same for v) at ``iu[i, j]``.
+    """
+    n = x.shape[0]
+    ku = iu.shape[1]
+    kv = iv.shape[1]
+    # a patch grid's bilinear model (the same four patches and weights for u and v) is unrolled:
+    # about 1.5x faster than the general loops on 30k events
+    shared4 = ku == 4 and kv == 4 and iu is iv and wu is wv
+    if shared4:
+        for i in range(n):
+            q0, q1, q2, q3 = iu[i, 0], iu[i, 1], iu[i, 2], iu[i, 3]
+            w0, w1, w2, w3 = wu[i, 0], wu[i, 1], wu[i, 2], wu[i, 3]
+            u[i] = w0 * theta[q0] + w1 * theta[q1] + w2 * theta[q2] + w3 * theta[q3]
+            v[i] = (w0 * theta[q0 + v_offset] + w1 * theta[q1 + v_offset] + w2 * theta[q2 + v_offset]
+                    + w3 * theta[q3 + v_offset])
+    else:
+        for i in range(n):
+            a = 0.0
+            for j in range(ku):
+                a += wu[i, j] * theta[iu[i, j]]
+            b = 0.0
+            for j in range(kv):
+                b += wv[i, j] * theta[iv[i, j] + v_offset]
+            u[i] = a
+            v[i] = b
+    total = _ts_loss_kernel(x, y, tau, pol, u, v, tau_refs, height, width, eps, normalize, True, s1, st,
+                            touched, gu, gv, losses, counts)
+    for k in range(grad.shape[0]):
+        grad[k] = 0.0
+    if shared4:
+        for i in range(n):
+            q0, q1, q2, q3 = iu[i, 0], iu[i, 1], iu[i, 2], iu[i, 3]
+            w0, w1, w2, w3 = wu[i, 0], wu[i, 1], wu[i, 2], wu[i, 3]
+            a = gu[i]
+            b = gv[i]
+            grad[q0] += w0 * a
+            grad[q1] += w1 * a
+            grad[q2] += w2 * a
+            grad[q3] += w3 * a
+            grad[q0 + v_offset] += w0 * b
+            grad[q1 + v_offset] += w1 * b
+            grad[q2 + v_offset] += w2 * b
+            grad[q3 + v_offset] += w3 * b
+    else:
+        for i in range(n):
+            g = gu[i]
+            for j in range(ku):
+                grad[iu[i, j]] += wu[i, j] * g
+            g = gv[i]
+            for j in range(kv):
+                grad[iv[i, j] + v_offset] += wv[i, j] * g
     return total
 
 
@@ -394,6 +476,20 @@ def timestamp_images(x, y, tau, pol, u, v, tau_ref: float, shape: tuple[int, int
                              int(shape[1]), float(eps))
 
 
+NORMALIZE_MODES = ("none", "touched", "soft")
+"""Normalisations of the timestamp loss (see the module docstring); index = the kernels' mode number."""
+
+
+def normalize_mode(normalize) -> str:
+    """The name in :data:`NORMALIZE_MODES` of a ``normalize`` argument (bools: False -> "none", True ->
+    "touched"); ValueError for anything else."""
+    if isinstance(normalize, (bool, np.bool_)):
+        return "touched" if normalize else "none"
+    if isinstance(normalize, str) and normalize in NORMALIZE_MODES:
+        return normalize
+    raise ValueError(f"normalize must be True, False or one of {NORMALIZE_MODES}, got {normalize!r}")
+
+
 class TimestampLoss:
     """The timestamp loss on a fixed image size, with a reusable workspace (not thread-safe).
 
@@ -401,11 +497,13 @@ class TimestampLoss:
         shape: (height, width) of the image the events are splatted into.
         tau_refs: reference times in normalised window time (default: start and end, eq. 8).
         eps: added to the weight sum in T's denominator (T = St / (S1 + eps)).
-        normalize: divide each reference's sum by the number of cells that received weight.
+        normalize: ``False`` / ``"none"``: the plain sum; ``True`` / ``"touched"``: each reference's sum
+            divided by the number of cells that received weight; ``"soft"``: divided by the soft cell
+            count ``sum_q S1 / (S1 + eps)`` (see the module docstring).
     """
 
     def __init__(self, shape: tuple[int, int], tau_refs=(0.0, 1.0), eps: float = 1e-9,
-                 normalize: bool = True) -> None:
+                 normalize: bool | str = True) -> None:
         self.height, self.width = int(shape[0]), int(shape[1])
         if self.height < 1 or self.width < 1:
             raise ValueError(f"image shape must be positive, got {shape}")
@@ -415,7 +513,8 @@ class TimestampLoss:
         if not eps >= 0:
             raise ValueError(f"eps must be >= 0, got {eps}")
         self.eps = float(eps)
-        self.normalize = bool(normalize)
+        self.normalize = normalize_mode(normalize)
+        self._mode = NORMALIZE_MODES.index(self.normalize)
         size = 2 * self.height * self.width
         self._s1 = np.zeros(size)
         self._st = np.zeros(size)
@@ -444,20 +543,41 @@ class TimestampLoss:
         gu = np.empty(n) if grad else np.empty(0)
         gv = np.empty(n) if grad else np.empty(0)
         loss = _ts_loss_kernel(x, y, tau, pol, u, v, self.tau_refs, self.height, self.width, self.eps,
-                               self.normalize, grad, self._s1, self._st, self._touched, gu, gv,
+                               self._mode, grad, self._s1, self._st, self._touched, gu, gv,
                                self.last_losses, self.last_counts)
         return (loss, gu, gv) if grad else loss
 
+    def linear_field(self, x, y, tau, pol, iu, wu, iv, wv, theta, v_offset: int = 0):
+        """Loss and ``dL/dtheta`` (K,) of the per-event flow ``u_i = sum_j wu[i, j] theta[iu[i, j]]``,
+        ``v_i = sum_j wv[i, j] theta[iv[i, j] + v_offset]`` (a motion model linear in its parameters: a
+        patch grid, a rotation), fused into one kernel call: the same loss and gradient as
+        :meth:`__call__` on that flow followed by the chain rule.
+
+        ``x, y, tau`` float64 (N,), ``pol`` int64 (N,); ``iu, iv`` int64 (N, Ku), (N, Kv) indices into
+        ``theta`` (unchecked); ``wu, wv`` float64 of the same shapes; ``theta`` float64 (K,). A patch grid
+        passes the same (idx, wts) for u and v with ``v_offset`` = the number of patches.
+        """
+        n = x.shape[0]
+        self._prepare(n)
+        theta = np.ascontiguousarray(theta, dtype=np.float64)
+        grad = np.empty(theta.shape[0])
+        u, v, gu, gv = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+        loss = _linear_field_loss_kernel(x, y, tau, pol, iu, wu, iv, wv, int(v_offset), theta, self.tau_refs,
+                                         self.height, self.width, self.eps, self._mode, self._s1, self._st,
+                                         self._touched, u, v, gu, gv, self.last_losses, self.last_counts, grad)
+        return loss, grad
+
 
 def timestamp_loss(x, y, tau, pol, u, v, shape: tuple[int, int], tau_refs=(0.0, 1.0), eps: float = 1e-9,
-                   normalize: bool = True, grad: bool = True):
+                   normalize: bool | str = True, grad: bool = True):
     """The timestamp loss (paper eqs. 5-8) of one window, with its exact gradient.
 
     Args:
         x, y: (N,) pixel coordinates. tau: (N,) normalised time in [0, 1]. pol: (N,) channel 0/1
             (see :func:`polarity_channel`). u, v: (N,) flow in pixels per window.
         shape: (height, width). tau_refs: reference times (default start and end of the window).
-        eps: denominator offset of T. normalize: divide by the number of cells with events.
+        eps: denominator offset of T. normalize: ``True`` / ``"touched"``: divide by the number of cells
+            with events; ``False`` / ``"none"``: the plain sum; ``"soft"``: divide by the soft cell count.
         grad: also return the gradient.
 
     Returns:

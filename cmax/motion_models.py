@@ -21,11 +21,14 @@ bilinear in ``(v, rho)``, so every gradient is an exact chain rule onto ``dL/du,
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 from .camera import PinholeCamera
+from .loss_kernels import TimestampLoss, _ts_loss_kernel
 from .patch_model import PatchGrid
 
-__all__ = ["RigidField", "RotationField", "rigid_flow_dense", "rotation_basis", "translation_basis"]
+__all__ = ["DenseRigidBasis", "RigidField", "RotationField", "rigid_flow_dense", "rotation_basis",
+           "translation_basis"]
 
 
 def rotation_basis(camera: PinholeCamera, x, y) -> tuple[np.ndarray, np.ndarray]:
@@ -82,6 +85,7 @@ class RigidField:
         s = grid.sampler(np.ravel(x), np.ravel(y))
         self.idx, self.wts, self.num_patches = s.idx, s.wts, s.num_patches
         self._last = None
+        self._fused = None
 
     def point_inverse_depth(self, rho) -> np.ndarray:
         """Per-point inverse depth (N,) of the patch values ``rho`` (gh, gw)."""
@@ -97,6 +101,29 @@ class RigidField:
         self._last = (v, r, tu, tv)
         return self.bu @ w + r * tu, self.bv @ w + r * tv
 
+    def timestamp_loss(self, loss: TimestampLoss, x, y, tau, pol, w, v, rho, scale: float = 1.0):
+        """The timestamp loss of the events (canvas coordinates ``x, y`` of this field's points, ``tau``,
+        ``pol``; see :class:`~cmax.loss_kernels.TimestampLoss`) warped by ``scale`` times this field, and
+        its gradient ``(dL/dw, dL/dv, dL/drho)``: ``flow``, the loss and ``vjp`` fused in one kernel call.
+
+        Returns ``(loss, dL/dw (3,), dL/dv (3,), dL/drho (gh, gw))``.
+        """
+        w, v = _vec3(w, "w"), _vec3(v, "v")
+        r = np.ascontiguousarray(rho, dtype=np.float64).ravel()
+        if r.size != self.num_patches:
+            raise ValueError(f"rho must have {self.num_patches} entries (grid {self.grid.grid_shape}), got {r.size}")
+        if self._fused is None:
+            c = np.ascontiguousarray
+            self._fused = (c(self.bu), c(self.bv), c(self.au), c(self.av), c(self.idx), c(self.wts))
+        n = self.bu.shape[0]
+        loss._prepare(n)
+        scratch = [np.empty(n) for _ in range(7)]
+        gw, gvel, grho = np.empty(3), np.empty(3), np.empty(self.num_patches)
+        value = _rigid_loss_kernel(x, y, tau, pol, *self._fused, w, v, r, float(scale), loss.tau_refs, loss.height,
+                                   loss.width, loss.eps, loss._mode, loss._s1, loss._st, loss._touched,
+                                   *scratch, loss.last_losses, loss.last_counts, gw, gvel, grho)
+        return value, gw, gvel, grho.reshape(self.grid.grid_shape)
+
     def vjp(self, gu, gv):
         if self._last is None:
             raise RuntimeError("vjp needs a flow() call first")
@@ -108,6 +135,43 @@ class RigidField:
         gr = gu * tu + gv * tv
         grho = np.bincount(self.idx.ravel(), (self.wts * gr[:, None]).ravel(), minlength=self.num_patches)
         return gw, gvel, grho.reshape(self.grid.grid_shape)
+
+
+@njit(cache=True, error_model="numpy")
+def _rigid_loss_kernel(x, y, tau, pol, bu, bv, au, av, idx, wts, w, vel, rho, scale, tau_refs, height, width, eps,
+                       normalize, s1, st, touched, u, v, gu, gv, r, tu, tv, losses, counts, gw, gvel, grho):
+    """Rigid flow (times ``scale``), the timestamp loss and the chain rule onto (w, v, rho) in one call."""
+    n = x.shape[0]
+    k = idx.shape[1]
+    for i in range(n):
+        ri = 0.0
+        for j in range(k):
+            ri += wts[i, j] * rho[idx[i, j]]
+        a = au[i, 0] * vel[0] + au[i, 1] * vel[1] + au[i, 2] * vel[2]
+        b = av[i, 0] * vel[0] + av[i, 1] * vel[1] + av[i, 2] * vel[2]
+        u[i] = scale * (bu[i, 0] * w[0] + bu[i, 1] * w[1] + bu[i, 2] * w[2] + ri * a)
+        v[i] = scale * (bv[i, 0] * w[0] + bv[i, 1] * w[1] + bv[i, 2] * w[2] + ri * b)
+        r[i] = ri
+        tu[i] = a
+        tv[i] = b
+    total = _ts_loss_kernel(x, y, tau, pol, u, v, tau_refs, height, width, eps, normalize, True, s1, st,
+                            touched, gu, gv, losses, counts)
+    for c in range(3):
+        gw[c] = 0.0
+        gvel[c] = 0.0
+    for p in range(grho.shape[0]):
+        grho[p] = 0.0
+    for i in range(n):
+        g_u = gu[i] * scale
+        g_v = gv[i] * scale
+        ri = r[i]
+        for c in range(3):
+            gw[c] += bu[i, c] * g_u + bv[i, c] * g_v
+            gvel[c] += ri * (au[i, c] * g_u + av[i, c] * g_v)
+        gr = g_u * tu[i] + g_v * tv[i]
+        for j in range(k):
+            grho[idx[i, j]] += wts[i, j] * gr
+    return total
 
 
 def rigid_flow_dense(camera: PinholeCamera, w, v=None, inverse_depth=None) -> np.ndarray:
@@ -126,3 +190,31 @@ def rigid_flow_dense(camera: PinholeCamera, w, v=None, inverse_depth=None) -> np
         u = u + rho * (au @ v)
         vv = vv + rho * (av @ v)
     return np.stack([u, vv]).reshape(2, h, wd)
+
+
+class DenseRigidBasis:
+    """:func:`rigid_flow_dense` for one camera with the per-pixel bases computed once (a solver reuses
+    it for every window: computing the bases is most of that function's cost)."""
+
+    def __init__(self, camera: PinholeCamera) -> None:
+        h, wd = camera.sensor_size
+        self.shape = (h, wd)
+        yy, xx = np.mgrid[0:h, 0:wd]
+        bu, bv = rotation_basis(camera, xx, yy)
+        au, av = translation_basis(camera, xx, yy)
+        self._rot = np.ascontiguousarray(np.stack([bu.T, bv.T]))  # (2, 3, H*W)
+        self._trans = np.ascontiguousarray(np.stack([au.T, av.T]))
+
+    def flow(self, w, v=None, inverse_depth=None) -> np.ndarray:
+        """The same (2, H, W) float64 field as ``rigid_flow_dense(camera, w, v, inverse_depth)``."""
+        h, wd = self.shape
+        w = _vec3(w, "w")
+        r = self._rot
+        out = w[0] * r[:, 0] + w[1] * r[:, 1] + w[2] * r[:, 2]
+        if v is not None:
+            v = _vec3(v, "v")
+            rho = np.broadcast_to(np.asarray(0.0 if inverse_depth is None else inverse_depth, np.float64),
+                                  (h, wd)).ravel()
+            t = self._trans
+            out += rho * (v[0] * t[:, 0] + v[1] * t[:, 1] + v[2] * t[:, 2])
+        return out.reshape(2, h, wd)

@@ -28,7 +28,10 @@ Method (deterministic: no random start; the dither below is seeded):
    its events better (a coarse grid blurs motion boundaries). Each level runs L-BFGS-B (scipy) on the
    analytic gradient of ``L_time / Z + smooth_weight * L_smooth / num_patches`` with the Charbonnier
    smoothness of paper eq. 9 between neighbouring patches (pixels per window). Coarse levels use a
-   downscaled image and a deterministic subsample of the events.
+   downscaled image and a deterministic subsample of the events. On the final grid only the patches at
+   motion boundaries (a neighbour's flow more than ``final_min_diff_px`` away) and their neighbours are
+   optimised, on their own events: where the field is smooth the coarser grid's solution is as good
+   (measured) and the finer grid's L-BFGS was a third of the solve.
 6. **No motion.** A solution lowering the loss by less than ``min_improvement`` of its zero-flow
    value is replaced by zero flow.
 """
@@ -45,7 +48,7 @@ from threadpoolctl import ThreadpoolController
 from .events import Events
 from .loss_kernels import TimestampLoss
 from .patch_model import MODELS, PatchGrid, PatchSampler
-from .patch_scores import patch_scores
+from .patch_scores import constant_patch_scores, patch_scores
 from .smoothness import charbonnier_smoothness
 
 __all__ = ["FlowResult", "PatchFlowConfig", "PatchFlowSolver", "solve_patch_flow"]
@@ -95,14 +98,19 @@ class PatchFlowConfig:
     search_levels: further levels (indices into the levels; 1 is the first patch grid, always
         searched) whose patches may switch to a searched flow: small objects show only on finer grids.
     propagation_rounds: on every finer grid, rounds in which a patch may take a neighbour's flow
-        (0 disables it); propagation_max_events: events it scores (0 = all; on the search canvas).
+        (0 disables it); propagation_max_events: events it scores (0 = all; on the search canvas);
+        propagation_min_diff_px: only patches with a neighbour whose flow differs by more than this (px
+        per window, either component) take part (0: every patch).
+    final_min_diff_px: the final grid's L-BFGS moves only the patches with a neighbour whose flow differs
+        by more than this (px per window, either component; at motion boundaries) and their
+        8-neighbours, on the events that depend on them (0: every patch, on all events).
     """
 
     patch_size: int = 16
     model: str = "bilinear"
     coarse_patch_sizes: tuple[int, ...] = (64, 32)
     level_scales: tuple[float, ...] = (0.25, 0.25, 1.0, 1.0)
-    level_max_events: tuple[int, ...] = (8000, 8000, 0, 0)
+    level_max_events: tuple[int, ...] = (4000, 4000, 0, 0)
     smooth_weight: float = 0.003
     smooth_eps: float = 0.05
     tau_refs: tuple[float, ...] = (0.0, 1.0)
@@ -110,14 +118,14 @@ class PatchFlowConfig:
     canvas_margin_px: int = 48
     dither: tuple[float, ...] = (0.7, 0.7, 0.5, 0.5)
     dither_seed: int = 0
-    max_iter: tuple[int, ...] = (25, 25, 20, 15)
+    max_iter: tuple[int, ...] = (20, 20, 15, 12)
     ftol: float = 1e-6
     min_events: int = 100
     min_improvement: float = 0.05
     min_events_per_patch: float = 20.0
     search_range_px: float = 24.0
     search_steps: int = 9
-    search_max_events: int = 8000
+    search_max_events: int = 4000
     search_scale: float = 0.5
     search_min_events: int = 100
     search_refine_rounds: int = 0
@@ -125,6 +133,8 @@ class PatchFlowConfig:
     search_levels: tuple[int, ...] = (2,)
     propagation_rounds: int = 2
     propagation_max_events: int = 15000
+    propagation_min_diff_px: float = 2.0
+    final_min_diff_px: float = 2.0
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:
@@ -152,6 +162,8 @@ class PatchFlowConfig:
             raise ValueError("canvas_margin_px must be > 0 (it also bounds the flow, px per window)")
         if self.search_range_px > self.canvas_margin_px:
             raise ValueError("search_range_px must not exceed canvas_margin_px")
+        if not (self.propagation_min_diff_px >= 0 and self.final_min_diff_px >= 0):
+            raise ValueError("propagation_min_diff_px and final_min_diff_px must be >= 0")
 
     def to_attrs(self) -> dict:
         """Flat dict of plain values, for HDF5 attributes."""
@@ -203,6 +215,22 @@ class _Level:
     sampler: PatchSampler
     index: int = 0
     z: float = 1.0
+    zero_loss: float = float("nan")
+    _field: tuple | None = None
+    cache: dict = field(default_factory=dict)  # per-level values computed once (owners, scoring subsets)
+
+    def field_loss(self, params: np.ndarray):
+        """Loss / z and its gradient (2 * num_patches,) with respect to the flattened patch parameters
+        (full-resolution px per window): the patch model's flow, the loss and the chain rule fused in
+        one kernel call (:meth:`cmax.loss_kernels.TimestampLoss.linear_field`)."""
+        if self._field is None:
+            idx = np.ascontiguousarray(self.sampler.idx)
+            wts = np.ascontiguousarray(self.sampler.wts * self.scale)
+            self._field = (idx, wts)
+        idx, wts = self._field
+        value, grad = self.loss.linear_field(self.x, self.y, self.tau, self.pol, idx, wts, idx, wts, params,
+                                             self.sampler.num_patches)
+        return value / self.z, grad / self.z
 
     def time_loss(self, u: np.ndarray, v: np.ndarray, grad: bool = True):
         """Loss / z (and gradient in full-resolution px per window) for full-resolution flows."""
@@ -229,22 +257,37 @@ class PatchFlowSolver:
             self._losses[shape] = TimestampLoss(shape, c.tau_refs, c.eps, normalize=False)
         return self._losses[shape]
 
-    def _make_level(self, grid: PatchGrid, scale: float, x, y, tau, pol, max_events: int | None) -> _Level:
-        """Events (full-res coordinates) mapped onto the padded canvas of an image scaled by ``scale``."""
+    def _make_level(self, grid: PatchGrid, scale: float, x, y, tau, pol, max_events: int | None,
+                    cache: dict | None = None, key=None) -> _Level:
+        """Events (full-res coordinates) mapped onto the padded canvas of an image scaled by ``scale``.
+
+        With ``cache`` (a dict) and ``key`` (naming the coordinates: scale, subsample and dither), the
+        canvas coordinates and the normalisation of an earlier level with the same key are reused (two
+        levels on one canvas differ only in their patch grid).
+        """
         h, w = self.shape
         n = x.shape[0]
         stride = max(1, int(np.ceil(n / max_events))) if max_events else 1
         sel = slice(None, None, stride)
         m = self.config.canvas_margin_px
         shape = (max(1, int(np.ceil((h + 2 * m) * scale))), max(1, int(np.ceil((w + 2 * m) * scale))))
-        # full-res pixel coordinate x -> canvas coordinate (x + m + 0.5) * scale - 0.5
-        xs = np.ascontiguousarray((x[sel] + m + 0.5) * scale - 0.5)
-        ys = np.ascontiguousarray((y[sel] + m + 0.5) * scale - 0.5)
-        level = _Level(grid, scale, self._loss(shape), xs, ys, np.ascontiguousarray(tau[sel]),
-                       np.ascontiguousarray(pol[sel]), grid.sampler(x[sel], y[sel]))
-        zero = np.zeros(xs.shape[0])
-        level.loss(level.x, level.y, level.tau, level.pol, zero, zero, grad=False)
-        level.z = max(1.0, float(level.loss.last_touched))
+        loss = self._loss(shape)
+        if cache is not None and key in cache:
+            xs, ys, ts, ps, z, zero_loss = cache[key]
+        else:
+            # full-res pixel coordinate x -> canvas coordinate (x + m + 0.5) * scale - 0.5
+            xs = np.ascontiguousarray((x[sel] + m + 0.5) * scale - 0.5)
+            ys = np.ascontiguousarray((y[sel] + m + 0.5) * scale - 0.5)
+            ts, ps = np.ascontiguousarray(tau[sel]), np.ascontiguousarray(pol[sel])
+            zero = np.zeros(xs.shape[0])
+            value = loss(xs, ys, ts, ps, zero, zero, grad=False)
+            z = max(1.0, float(loss.last_touched))
+            zero_loss = value / z
+            if cache is not None:
+                cache[key] = (xs, ys, ts, ps, z, zero_loss)
+        level = _Level(grid, scale, loss, xs, ys, ts, ps, grid.sampler(x[sel], y[sel]))
+        level.z = z
+        level.zero_loss = zero_loss
         return level
 
     def _objective(self, level: _Level, counter: list):
@@ -254,12 +297,9 @@ class PatchFlowSolver:
 
         def fun(theta):
             counter[0] += 1
-            params = theta.reshape(gshape)
-            u, v = level.sampler.flow(params)
-            loss, gu, gv = level.time_loss(u, v)
-            grad = level.sampler.vjp(gu, gv).ravel()
+            loss, grad = level.field_loss(theta)
             if c.smooth_weight > 0 and npatch > 1:
-                s, gs = charbonnier_smoothness(params, c.smooth_eps, c.smooth_weight / npatch)
+                s, gs = charbonnier_smoothness(theta.reshape(gshape), c.smooth_eps, c.smooth_weight / npatch)
                 loss += s
                 grad += gs.ravel()
             return loss, grad
@@ -277,6 +317,47 @@ class PatchFlowSolver:
                                 "maxcor": 10})
         return res.x.reshape((2,) + level.grid.grid_shape), float(res.fun), int(res.nit)
 
+    def _minimize_boundaries(self, level: _Level, params: np.ndarray, counter: list) -> tuple[np.ndarray, int]:
+        """The final level's L-BFGS on the patches at motion boundaries only.
+
+        Active: the patches with a 4-neighbour whose flow differs by more than ``final_min_diff_px``
+        (either component), and their 8-neighbours. Only their parameters move; the loss is evaluated on
+        the events of the active patches and of the ring of patches around them (the events whose flow or
+        cells depend on an active parameter). Elsewhere the field is smooth and the coarser grid's
+        solution (resampled) stands: a finer grid there only added noise (measured: rotation scene 5.9
+        -> 5.8 %, mean of seeds 0-7) and cost a third of the solve. Returns (parameters, iterations).
+        """
+        c = self.config
+        gh, gw = level.grid.grid_shape
+        p = params.reshape(2, gh, gw)
+        active = _dilate(_boundaries(p, c.final_min_diff_px))
+        if not active.any():
+            return params, 0
+        ring = _dilate(active).ravel()
+        sel = np.any(ring[level.sampler.idx], axis=1)
+        sub = _subset(level, sel)
+        # the level's objective (data / z + smoothness) times z / (the subset's cells at zero flow): of
+        # order one like the other levels' (L-BFGS's ftol is relative to max(|f|, 1))
+        zero = np.zeros(sub.x.shape[0])
+        sub.loss(sub.x, sub.y, sub.tau, sub.pol, zero, zero, grad=False)
+        factor = level.z / max(1.0, float(sub.loss.last_touched))
+        ai = np.flatnonzero(np.concatenate([active.ravel(), active.ravel()]))
+        full = params.ravel().astype(np.float64)
+        fun = self._objective(sub, counter)
+
+        def restricted(x):
+            theta = full.copy()
+            theta[ai] = x
+            value, grad = fun(theta)
+            return value * factor, grad[ai] * factor
+
+        bound = float(c.canvas_margin_px)
+        res = minimize(restricted, np.clip(full[ai], -bound, bound), jac=True, method="L-BFGS-B",
+                       bounds=[(-bound, bound)] * ai.size,
+                       options={"maxiter": c.max_iter[level.index], "ftol": c.ftol, "gtol": 1e-10, "maxcor": 10})
+        full[ai] = res.x
+        return full.reshape(params.shape), int(res.nit)
+
     def _patch_scores(self, level: _Level, u: np.ndarray, v: np.ndarray, owner: np.ndarray) -> np.ndarray:
         """Per-patch scores (K, num_patches) of K fields of per-event flows ``u, v`` (K, N), in
         full-resolution px per window, on ``level`` (see :mod:`cmax.patch_scores`)."""
@@ -287,8 +368,10 @@ class PatchFlowSolver:
 
     @staticmethod
     def _owner(level: _Level) -> np.ndarray:
-        """The patch each event belongs to (the largest weight of the patch model)."""
-        return level.sampler.idx[np.arange(level.x.shape[0]), np.argmax(level.sampler.wts, axis=1)]
+        """The patch each event belongs to (the largest weight of the patch model; cached per level)."""
+        if "owner" not in level.cache:
+            level.cache["owner"] = level.sampler.idx[np.arange(level.x.shape[0]), np.argmax(level.sampler.wts, axis=1)]
+        return level.cache["owner"]
 
     def _propagate(self, level: _Level, params: np.ndarray, counter) -> np.ndarray:
         """Let each patch take a 4-neighbour's flow where that scores better on its own events.
@@ -297,9 +380,13 @@ class PatchFlowSolver:
         often outside the basin of their true flow, which a neighbour across the old boundary holds.
         Each round scores five fields (own flow; the left, right, upper, lower neighbour's) with
         :meth:`_patch_scores` and keeps, per patch, the best (a change needs ``search_min_gain``).
+        Only patches with a neighbour whose flow differs by more than ``propagation_min_diff_px``
+        (either component) may change, and only their events and their neighbours' are scored (in a
+        smooth field, no patch is a candidate and nothing is scored).
         """
         c = self.config
         gh, gw = level.grid.grid_shape
+        npatch = gh * gw
         level, owner = self._scoring_level(level, c.propagation_max_events)
         p = params.copy()
         for _ in range(c.propagation_rounds):
@@ -310,23 +397,41 @@ class PatchFlowSolver:
                 edge[axis] = 0 if shift == 1 else -1
                 q[tuple(edge)] = p[tuple(edge)]  # no wrap-around: border patches keep their own flow
                 fields.append(q)
-            flows = [level.sampler.flow(f) for f in fields]
-            scores = self._patch_scores(level, np.stack([f[0] for f in flows]), np.stack([f[1] for f in flows]),
-                                        owner)
+            stacked = np.stack([f.reshape(2, -1) for f in fields])  # (5, 2, P)
+            candidate = _boundaries(p, c.propagation_min_diff_px).ravel()
+            if not candidate.any():
+                break
+            # the candidates' events and their neighbours' (whose warped events share cells with them)
+            near = candidate.reshape(gh, gw).copy()
+            near[1:] |= candidate.reshape(gh, gw)[:-1]
+            near[:-1] |= candidate.reshape(gh, gw)[1:]
+            near[:, 1:] |= near[:, :-1].copy()
+            near[:, :-1] |= near[:, 1:].copy()
+            sel = near.ravel()[owner]
+            sub = level if sel.all() else _subset(level, sel)
+            sub_owner = owner if sel.all() else owner[np.flatnonzero(sel)]
+            flows = [sub.sampler.flow(f) for f in fields]
+            scores = self._patch_scores(sub, np.stack([f[0] for f in flows]), np.stack([f[1] for f in flows]),
+                                        sub_owner)
             counter[0] += len(fields)
             best = np.argmin(scores, axis=0)
-            gain = scores[best, np.arange(gh * gw)] < scores[0] * (1.0 - c.search_min_gain)
+            gain = candidate & (scores[best, np.arange(npatch)] < scores[0] * (1.0 - c.search_min_gain))
             choice = np.where(gain, best, 0)
             if not choice.any():
                 break
-            stacked = np.stack([f.reshape(2, -1) for f in fields])  # (5, 2, P)
-            p = stacked[choice, :, np.arange(gh * gw)].T.reshape(p.shape)
+            p = stacked[choice, :, np.arange(npatch)].T.reshape(p.shape)
         return p
 
     def _scoring_level(self, level: _Level, max_events: int) -> tuple[_Level, np.ndarray]:
         """``level``'s events for the discrete scores: at most ``max_events`` of them (stride
         subsample; 0 = all), on a canvas at most ``search_scale`` of full resolution (it stays in
         cache); and the patch each belongs to."""
+        key = ("scoring", max_events)
+        if key not in level.cache:
+            level.cache[key] = self._make_scoring_level(level, max_events)
+        return level.cache[key]
+
+    def _make_scoring_level(self, level: _Level, max_events: int) -> tuple[_Level, np.ndarray]:
         c = self.config
         stride = max(1, int(np.ceil(level.x.shape[0] / max_events))) if max_events else 1
         scale = min(level.scale, c.search_scale)
@@ -353,8 +458,9 @@ class PatchFlowSolver:
         offsets = np.linspace(-c.search_range_px, c.search_range_px, c.search_steps)
         flows = np.array([(du, dv) for dv in offsets for du in offsets])
         sub, owner = self._scoring_level(level, c.search_max_events)
-        ones = np.ones(sub.x.shape[0])
-        scores = self._patch_scores(sub, flows[:, :1] * ones, flows[:, 1:] * ones, owner)
+        gh, gw = sub.grid.grid_shape
+        scores = constant_patch_scores(sub.x, sub.y, sub.tau, sub.pol, flows * sub.scale, owner, gh * gw,
+                                       (sub.loss.height, sub.loss.width), c.eps)
         counter[0] += flows.shape[0]
         glob = flows[np.argmin(scores.sum(axis=1))]
         best_k = np.argmin(scores, axis=0)
@@ -447,16 +553,23 @@ class PatchFlowSolver:
         sizes = [float(max(h, w))] + [float(s) for s in c.coarse_patch_sizes] + [float(c.patch_size)]
         grids = [PatchGrid(self.shape, sizes[0], "constant")]
         grids += [PatchGrid(self.shape, s, c.model) for s in sizes[1:]]
-        levels = [self._make_level(g, s, events.x + jx * d, events.y + jy * d, tau, pol, m or None)
+        cache: dict = {}
+        coords: dict = {}
+
+        def dithered(d: float):
+            if d not in coords:
+                coords[d] = (events.x + jx * d, events.y + jy * d)
+            return coords[d]
+
+        levels = [self._make_level(g, s, *dithered(d), tau, pol, m or None, cache, (s, m, d))
                   for g, s, m, d in zip(grids, c.level_scales, c.level_max_events, c.dither, strict=True)]
         for i, level in enumerate(levels):
             level.index = i
         # the losses reported (and the no-motion test) are measured at full resolution with the
         # largest dither: a finer dither makes zero flow on integer coordinates look artificially sharp
         d = max(c.dither)
-        report = self._make_level(final_grid, 1.0, events.x + jx * d, events.y + jy * d, tau, pol, None)
-        zeros = np.zeros(report.x.shape[0])
-        loss_before = float(report.time_loss(zeros, zeros, grad=False))
+        report = self._make_level(final_grid, 1.0, *dithered(d), tau, pol, None, cache, (1.0, 0, d))
+        loss_before = float(report.zero_loss)
 
         counter = [0]
         params, iterations = self._start(levels, counter)
@@ -471,7 +584,10 @@ class PatchFlowSolver:
                     params = self._switch(level, params, *self._search(level, counter)[1:], counter)
                 if c.propagation_rounds > 0:
                     params = self._propagate(level, params, counter)
-            params, _, it = self._minimize(level, params, counter)
+            if k == len(levels) - 1 and k > 1 and c.final_min_diff_px > 0:
+                params, it = self._minimize_boundaries(level, params, counter)
+            else:
+                params, _, it = self._minimize(level, params, counter)
             iterations += it
             solved = level.grid
         if solved is not final_grid and solved.grid_shape != final_grid.grid_shape:
@@ -489,10 +605,49 @@ class PatchFlowSolver:
                           counter[0], time.perf_counter() - start, "ok", n)
 
 
+def _boundaries(params: np.ndarray, threshold: float) -> np.ndarray:
+    """(gh, gw) mask of the patches at a motion boundary of the (2, gh, gw) field: a 4-neighbour's flow
+    differs by more than ``threshold`` (either component)."""
+    p = np.asarray(params, dtype=np.float64)
+    mask = np.zeros(p.shape[1:], dtype=bool)
+    big_x = np.abs(np.diff(p, axis=2)).max(axis=0) > threshold
+    big_y = np.abs(np.diff(p, axis=1)).max(axis=0) > threshold
+    mask[:, 1:] |= big_x
+    mask[:, :-1] |= big_x
+    mask[1:] |= big_y
+    mask[:-1] |= big_y
+    return mask
+
+
+def _dilate(mask: np.ndarray) -> np.ndarray:
+    """A (gh, gw) boolean mask grown by one patch in all eight directions."""
+    out = mask.copy()
+    out[1:] |= mask[:-1]
+    out[:-1] |= mask[1:]
+    rows = out.copy()
+    out[:, 1:] |= rows[:, :-1]
+    out[:, :-1] |= rows[:, 1:]
+    return out
+
+
+def _subset(level: _Level, sel: np.ndarray) -> _Level:
+    """The events ``sel`` (boolean mask) of ``level``, on its canvas."""
+    s = level.sampler
+    i = np.flatnonzero(sel)
+    return _Level(level.grid, level.scale, level.loss, level.x[i], level.y[i], level.tau[i], level.pol[i],
+                  PatchSampler(s.idx[i], s.wts[i], s.num_patches), level.index, level.z)
+
+
 def _events_per_patch(grid: PatchGrid, events: Events) -> float:
     """Mean number of events in the patches of ``grid`` that hold any."""
-    idx = grid.sampler(events.x, events.y).idx[:, 0]
-    counts = np.bincount(idx)
+    gh, gw = grid.grid_shape
+    if grid.model == "constant":
+        px = np.clip(np.floor(np.asarray(events.x, np.float64) / grid.patch_size).astype(np.int64), 0, gw - 1)
+        py = np.clip(np.floor(np.asarray(events.y, np.float64) / grid.patch_size).astype(np.int64), 0, gh - 1)
+    else:  # the first of the four patches of the bilinear model (``grid.sampler(...).idx[:, 0]``)
+        px = grid._axis_weights(events.x, gw)[0]
+        py = grid._axis_weights(events.y, gh)[0]
+    counts = np.bincount(py * gw + px)
     return float(counts.sum() / max(1, np.count_nonzero(counts)))
 
 

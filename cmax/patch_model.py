@@ -13,6 +13,7 @@ Both maps are linear in the parameters, so the gradient is the transpose (``vjp`
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from numba import njit
@@ -64,17 +65,15 @@ class PatchGrid:
             idx = (py * gw + px)[:, None]
             wts = np.ones((idx.shape[0], 1))
         else:
-            x0, x1, fx = self._axis_weights(x, gw)
-            y0, y1, fy = self._axis_weights(y, gh)
-            idx = np.stack([y0 * gw + x0, y0 * gw + x1, y1 * gw + x0, y1 * gw + x1], axis=1)
-            wts = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], axis=1)
+            idx, wts = _bilinear_sampler(np.ascontiguousarray(x, dtype=np.float64).ravel(),
+                                         np.ascontiguousarray(y, dtype=np.float64).ravel(),
+                                         float(self.patch_size), gh, gw)
         return PatchSampler(idx, wts, gh * gw)
 
     def dense(self, params: np.ndarray) -> np.ndarray:
         """The (2, H, W) field of the parameters at every pixel centre."""
         h, w = self.shape
-        yy, xx = np.mgrid[0:h, 0:w]
-        out = self.sampler(xx.ravel(), yy.ravel()).flow(params)
+        out = _pixel_sampler(self).flow(params)
         return np.stack(out).reshape(2, h, w)
 
     def resample_from(self, coarse: PatchGrid, coarse_params: np.ndarray) -> np.ndarray:
@@ -90,11 +89,58 @@ class PatchGrid:
         return np.stack([u, v]).reshape(2, gh, gw)
 
 
+@njit(cache=True, inline="always")
+def _axis_weight(coord, patch_size, count):
+    """:meth:`PatchGrid._axis_weights` of one coordinate: (lower centre index, upper index, weight)."""
+    c = (coord + 0.5) / patch_size - 0.5
+    c = min(max(c, 0.0), count - 1.0)
+    i0 = min(int(np.floor(c)), max(count - 2, 0))
+    f = c - i0 if count > 1 else 0.0
+    return i0, min(i0 + 1, count - 1), f
+
+
+@njit(cache=True)
+def _bilinear_sampler(x, y, patch_size, gh, gw):
+    """The bilinear model's (idx, wts), each (N, 4), in one pass (the same arithmetic as the numpy
+    definition in :meth:`PatchGrid._axis_weights`)."""
+    n = x.shape[0]
+    idx = np.empty((n, 4), np.int64)
+    wts = np.empty((n, 4))
+    for i in range(n):
+        x0, x1, fx = _axis_weight(x[i], patch_size, gw)
+        y0, y1, fy = _axis_weight(y[i], patch_size, gh)
+        idx[i, 0] = y0 * gw + x0
+        idx[i, 1] = y0 * gw + x1
+        idx[i, 2] = y1 * gw + x0
+        idx[i, 3] = y1 * gw + x1
+        wts[i, 0] = (1 - fx) * (1 - fy)
+        wts[i, 1] = fx * (1 - fy)
+        wts[i, 2] = (1 - fx) * fy
+        wts[i, 3] = fx * fy
+    return idx, wts
+
+
+@lru_cache(maxsize=8)
+def _pixel_sampler(grid: PatchGrid) -> PatchSampler:
+    """The sampler of every pixel centre of ``grid`` (cached: a solver's final grid is fixed, and building
+    it costs more than using it)."""
+    h, w = grid.shape
+    yy, xx = np.mgrid[0:h, 0:w]
+    return grid.sampler(xx.ravel(), yy.ravel())
+
+
 @njit(cache=True)
 def _gather(idx, wts, p0, p1):
     n, k = idx.shape
     u = np.zeros(n)
     v = np.zeros(n)
+    if k == 4:  # the bilinear model, unrolled (the same sums in the same order)
+        for i in range(n):
+            q0, q1, q2, q3 = idx[i, 0], idx[i, 1], idx[i, 2], idx[i, 3]
+            w0, w1, w2, w3 = wts[i, 0], wts[i, 1], wts[i, 2], wts[i, 3]
+            u[i] = w0 * p0[q0] + w1 * p0[q1] + w2 * p0[q2] + w3 * p0[q3]
+            v[i] = w0 * p1[q0] + w1 * p1[q1] + w2 * p1[q2] + w3 * p1[q3]
+        return u, v
     for i in range(n):
         for j in range(k):
             q = idx[i, j]

@@ -21,7 +21,41 @@ from numba import njit
 
 from .loss_kernels import _cell, _corner, _splat_pass
 
-__all__ = ["patch_scores"]
+__all__ = ["affine_patch_scores", "constant_patch_scores", "patch_scores"]
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _score_field(x, y, tau, pol, u, v, owner, height, width, eps, s1, st, touched, qs, fxs, fys, out):
+    """Add one field's per-patch scores to ``out`` (num_patches,); leaves ``s1``/``st`` zeroed."""
+    n = x.shape[0]
+    hw = height * width
+    nt = _splat_pass(x, y, tau, pol, u, v, 0.5, height, width, s1, st, touched, qs, fxs, fys)
+    for j in range(nt):  # per cell: T^2 / S1, the share of one unit of weight
+        q = touched[j]
+        t = st[q] / (s1[q] + eps)
+        st[q] = t * t / s1[q]
+    for i in range(n):
+        q = qs[i]
+        if q >= 0:  # all four corners inside: the cell and fractions of the splat pass
+            fx = fxs[i]
+            fy = fys[i]
+            q2 = q + width
+            acc = ((1.0 - fx) * ((1.0 - fy) * st[q] + fy * st[q2])
+                   + fx * ((1.0 - fy) * st[q + 1] + fy * st[q2 + 1]))
+        else:
+            dt = 0.5 - tau[i]
+            x0, y0, fx, fy = _cell(x[i] + dt * u[i], y[i] + dt * v[i])
+            base = pol[i] * hw
+            acc = 0.0
+            for c in range(4):
+                q, w, _, _ = _corner(x0, y0, fx, fy, c, height, width)
+                if q >= 0:
+                    acc += w * st[base + q]
+        out[owner[i]] += acc
+    for j in range(nt):
+        q = touched[j]
+        s1[q] = 0.0
+        st[q] = 0.0
 
 
 @njit(cache=True, error_model="numpy")
@@ -36,34 +70,67 @@ def _scores_kernel(x, y, tau, pol, u, v, owner, num_patches, height, width, eps)
     fys = np.empty(n)
     out = np.zeros((k_fields, num_patches))
     for k in range(k_fields):
-        nt = _splat_pass(x, y, tau, pol, u[k], v[k], 0.5, height, width, s1, st, touched, qs, fxs, fys)
-        for j in range(nt):  # per cell: T^2 / S1, the share of one unit of weight
-            q = touched[j]
-            t = st[q] / (s1[q] + eps)
-            st[q] = t * t / s1[q]
-        for i in range(n):
-            q = qs[i]
-            if q >= 0:  # all four corners inside: the cell and fractions of the splat pass
-                fx = fxs[i]
-                fy = fys[i]
-                q2 = q + width
-                acc = ((1.0 - fx) * ((1.0 - fy) * st[q] + fy * st[q2])
-                       + fx * ((1.0 - fy) * st[q + 1] + fy * st[q2 + 1]))
-            else:
-                dt = 0.5 - tau[i]
-                x0, y0, fx, fy = _cell(x[i] + dt * u[k, i], y[i] + dt * v[k, i])
-                base = pol[i] * hw
-                acc = 0.0
-                for c in range(4):
-                    q, w, _, _ = _corner(x0, y0, fx, fy, c, height, width)
-                    if q >= 0:
-                        acc += w * st[base + q]
-            out[k, owner[i]] += acc
-        for j in range(nt):
-            q = touched[j]
-            s1[q] = 0.0
-            st[q] = 0.0
+        _score_field(x, y, tau, pol, u[k], v[k], owner, height, width, eps, s1, st, touched, qs, fxs, fys, out[k])
     return out
+
+
+@njit(cache=True)
+def _workspace(n, hw):
+    """Zeroed splat images ``s1``, ``st`` (2 H W), the touched list, and per-event scratch (cells,
+    fractions, flow) for :func:`_score_field` over ``n`` events."""
+    return (np.zeros(2 * hw), np.zeros(2 * hw), np.empty(min(4 * n, 2 * hw), dtype=np.int64), np.empty(n, np.int64),
+            np.empty(n), np.empty(n), np.empty(n), np.empty(n))
+
+
+@njit(cache=True, error_model="numpy")
+def _constant_scores_kernel(x, y, tau, pol, flows, owner, num_patches, height, width, eps):
+    k_fields = flows.shape[0]
+    n = x.shape[0]
+    hw = height * width
+    s1, st, touched, qs, fxs, fys, u, v = _workspace(n, hw)
+    out = np.zeros((k_fields, num_patches))
+    for k in range(k_fields):
+        u[:] = flows[k, 0]
+        v[:] = flows[k, 1]
+        _score_field(x, y, tau, pol, u, v, owner, height, width, eps, s1, st, touched, qs, fxs, fys, out[k])
+    return out
+
+
+@njit(cache=True, error_model="numpy")
+def _affine_scores_kernel(x, y, tau, pol, base_u, base_v, dir_u, dir_v, coefs, scale, owner, num_patches, height,
+                          width, eps):
+    n_dirs, n = dir_u.shape
+    n_coefs = coefs.shape[0]
+    hw = height * width
+    s1, st, touched, qs, fxs, fys, u, v = _workspace(n, hw)
+    out = np.zeros((n_dirs, n_coefs, num_patches))
+    for d in range(n_dirs):
+        for k in range(n_coefs):
+            r = coefs[k]
+            for i in range(n):
+                u[i] = (base_u[i] + r * dir_u[d, i]) * scale
+                v[i] = (base_v[i] + r * dir_v[d, i]) * scale
+            _score_field(x, y, tau, pol, u, v, owner, height, width, eps, s1, st, touched, qs, fxs, fys,
+                         out[d, k])
+    return out
+
+
+def affine_patch_scores(x, y, tau, pol, base_u, base_v, dir_u, dir_v, coefs, scale: float, owner,
+                        num_patches: int, shape: tuple[int, int], eps: float) -> np.ndarray:
+    """Scores (D, K, num_patches) of the D x K fields ``(base + coefs[k] * dir[d]) * scale`` (per event:
+    ``base_u, base_v`` (N,), ``dir_u, dir_v`` (D, N), ``coefs`` (K,)): :func:`patch_scores` of that
+    family (a plane sweep: a rotation plus a translation direction times an inverse depth) without
+    building (D * K, N) flow arrays."""
+    f64 = np.float64
+    du = np.ascontiguousarray(np.atleast_2d(dir_u), dtype=f64)
+    dv = np.ascontiguousarray(np.atleast_2d(dir_v), dtype=f64)
+    n = np.shape(x)[0]
+    if du.shape != dv.shape or du.shape[1] != n or np.shape(base_u) != (n,) or np.shape(base_v) != (n,):
+        raise ValueError(f"base_u, base_v must be (N,) and dir_u, dir_v (D, N) with N = {n}")
+    c = np.ascontiguousarray
+    return _affine_scores_kernel(c(x, f64), c(y, f64), c(tau, f64), c(pol, np.int64), c(base_u, f64), c(base_v, f64),
+                                 du, dv, c(np.ravel(coefs), f64), float(scale), c(owner, np.int64), int(num_patches),
+                                 int(shape[0]), int(shape[1]), float(eps))
 
 
 def patch_scores(x, y, tau, pol, u, v, owner, num_patches: int, shape: tuple[int, int],
@@ -84,3 +151,16 @@ def patch_scores(x, y, tau, pol, u, v, owner, num_patches: int, shape: tuple[int
                           np.ascontiguousarray(tau, np.float64), np.ascontiguousarray(pol, np.int64), u, v,
                           np.ascontiguousarray(owner, np.int64), int(num_patches), int(shape[0]),
                           int(shape[1]), float(eps))
+
+
+def constant_patch_scores(x, y, tau, pol, flows, owner, num_patches: int, shape: tuple[int, int],
+                          eps: float) -> np.ndarray:
+    """Scores (K, num_patches) of K constant fields ``flows`` (K, 2) (every event takes flow k; canvas
+    pixels per window): :func:`patch_scores` of those fields without building (K, N) flow arrays."""
+    f = np.ascontiguousarray(np.atleast_2d(flows), dtype=np.float64)
+    if f.ndim != 2 or f.shape[1] != 2:
+        raise ValueError(f"flows must be (K, 2), got {f.shape}")
+    return _constant_scores_kernel(np.ascontiguousarray(x, np.float64), np.ascontiguousarray(y, np.float64),
+                                   np.ascontiguousarray(tau, np.float64), np.ascontiguousarray(pol, np.int64), f,
+                                   np.ascontiguousarray(owner, np.int64), int(num_patches), int(shape[0]),
+                                   int(shape[1]), float(eps))

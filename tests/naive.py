@@ -97,29 +97,35 @@ def timestamp_images(x, y, tau, pol, u, v, tau_ref: float, height: int, width: i
 
 
 def timestamp_loss_per_ref(x, y, tau, pol, u, v, height: int, width: int, tau_refs=(0.0, 1.0),
-                           eps: float = 1e-9, normalize: bool = True) -> list[float]:
+                           eps: float = 1e-9, normalize: bool | str = True) -> list[float]:
     """Per reference time: sum_q (T_+(q)^2 + T_-(q)^2) / Z.
 
-    Z = the number of (pixel, polarity) cells with S1 > 0 when ``normalize`` (1 if there are none), else 1.
+    Z = the number of (pixel, polarity) cells with S1 > 0 when ``normalize`` is True / "touched" (1 if there
+    are none), sum_q S1 / (S1 + eps) when "soft" (1 if that is 0), else 1.
     """
     out = []
     for tr in tau_refs:
         s1, tmap = timestamp_images(x, y, tau, pol, u, v, tr, height, width, eps)
         value = 0.0
         cells = 0
+        soft = 0.0
         for c in range(2):
             for r in range(height):
                 for col in range(width):
                     value += tmap[c, r, col] ** 2
                     if s1[c, r, col] > 0:
                         cells += 1
-        z = cells if (normalize and cells > 0) else 1
+                        soft += s1[c, r, col] / (s1[c, r, col] + eps)
+        if normalize == "soft":
+            z = soft if soft > 0 else 1
+        else:
+            z = cells if (normalize in (True, "touched") and cells > 0) else 1
         out.append(value / z)
     return out
 
 
 def timestamp_loss(x, y, tau, pol, u, v, height: int, width: int, tau_refs=(0.0, 1.0), eps: float = 1e-9,
-                   normalize: bool = True) -> float:
+                   normalize: bool | str = True) -> float:
     """The timestamp loss (paper eqs. 5-8): the sum over tau_refs of :func:`timestamp_loss_per_ref`."""
     return float(sum(timestamp_loss_per_ref(x, y, tau, pol, u, v, height, width, tau_refs, eps, normalize)))
 

@@ -91,17 +91,28 @@ def test_rigid_motion_direction_and_depth_order():
     box = (abs(xx - 120) < 50) & (abs(yy - 90) < 40)
     rho = np.where(box, 0.12, 0.03)  # per window, |v| = 1 per window
     ev = _field_window(rigid_flow_dense(CAM, w_true, v_true, rho), seed=3)
-    r = EgomotionSolver(CAM).solve(ev, 0.0, 1.0)
-    assert r.status == "ok"
-    v = r.linear_velocity
-    assert np.linalg.norm(v) == pytest.approx(1.0)
-    angle = np.degrees(np.arccos(np.clip(v @ v_true, -1, 1)))
-    assert angle < 15.0  # measured 11.6 deg (the rotation / translation ambiguity of a narrow view)
-    assert np.linalg.norm(r.angular_velocity_rad_per_s - w_true) < 0.012  # measured 0.0086 rad
+    # One solve is a draw: the direction moves by ~15 deg with the seed of the coordinate dither, and
+    # the objective's own minimum (L-BFGS started at the true motion ends there) is ~24 deg off on this
+    # scene. Measured over dither seeds 0-4: direction 6.4 / 15.3 / 9.4 / 22.5 / 13.5 deg, w error
+    # 0.003-0.007 rad, flow AEE 0.21-0.24 of the mean flow (the configuration before the speed work:
+    # 7.0 / 24.5 / 28.8 deg on seeds 0-2; the earlier bound of 15 deg on seed 0 alone held by the draw).
+    # So the test bounds the median of five seeds.
+    angles, w_errors, flow_errors = [], [], []
+    for seed in range(5):
+        r = EgomotionSolver(CAM, EgomotionConfig(dither_seed=seed)).solve(ev, 0.0, 1.0)
+        assert r.status == "ok"
+        v = r.linear_velocity
+        assert np.linalg.norm(v) == pytest.approx(1.0)
+        angles.append(np.degrees(np.arccos(np.clip(v @ v_true, -1, 1))))
+        w_errors.append(np.linalg.norm(r.angular_velocity_rad_per_s - w_true))
+        flow_aee, mean = _aee(r.flow_px_per_s, rigid_flow_dense(CAM, w_true, v_true, rho))
+        flow_errors.append(flow_aee / mean)
+    assert np.median(angles) < 20.0  # measured 13.5 deg
+    assert max(angles) < 35.0  # measured 22.5 deg
+    assert np.median(w_errors) < 0.012  # measured 0.0046 rad
+    assert np.median(flow_errors) < 0.25  # measured 0.226
     extras = r.extra_arrays()
     assert extras["relative_inverse_depth"].shape == SHAPE and "inverse_depth" not in extras
-    flow_aee, mean = _aee(r.flow_px_per_s, rigid_flow_dense(CAM, w_true, v_true, rho))
-    assert flow_aee < 0.25 * mean
 
 
 def test_stereo_makes_speed_and_depth_metric():
@@ -113,17 +124,22 @@ def test_stereo_makes_speed_and_depth_metric():
     flow = rigid_flow_dense(CAM, w_true, v_true, rho)
     left = _field_window(flow, seed=4)
     right = _field_window(flow, seed=4, shift_x=CAM.fx * 1.0 * rho)  # disparity fx b rho: 6 and 24 px
-    solver = StereoEgomotionSolver(CAM, right_cam, right)
-    r = solver.solve(left, 0.0, 1.0)
-    assert r.status == "ok" and r.metric
-    # measured: speed 1.42 m/s (the monocular direction is 27 deg off here and its depths are off in
-    # ratio, which biases the scale), box 0.137 1/m (+14 %), wall 0.0312 1/m (+4 %)
-    assert np.linalg.norm(r.linear_velocity) == pytest.approx(1.0, rel=0.5)
-    extras = r.extra_arrays()
-    assert "inverse_depth" in extras and "relative_inverse_depth" not in extras
-    d = r.inverse_depth
-    assert np.median(d[70:110, 90:150]) == pytest.approx(0.12, rel=0.25)
-    assert np.median(d[:, :30]) == pytest.approx(0.03, rel=0.15)
+    # the median of three dither seeds (see test_rigid_motion_direction_and_depth_order): the speed
+    # follows the monocular direction's error (20-27 deg here). Measured over seeds 0-4: speed 0.82 /
+    # 1.56 / 0.97 / 1.25 / 0.63 m/s, box 0.126-0.169 1/m, wall 0.0308-0.0313 1/m
+    speeds, boxes, walls = [], [], []
+    for seed in (0, 1, 2):
+        solver = StereoEgomotionSolver(CAM, right_cam, right, config=EgomotionConfig(dither_seed=seed))
+        r = solver.solve(left, 0.0, 1.0)
+        assert r.status == "ok" and r.metric
+        extras = r.extra_arrays()
+        assert "inverse_depth" in extras and "relative_inverse_depth" not in extras
+        speeds.append(np.linalg.norm(r.linear_velocity))
+        boxes.append(np.median(r.inverse_depth[70:110, 90:150]))
+        walls.append(np.median(r.inverse_depth[:, :30]))
+    assert np.median(speeds) == pytest.approx(1.0, rel=0.5)  # measured 0.97
+    assert np.median(boxes) == pytest.approx(0.12, rel=0.25)  # measured 0.148
+    assert np.median(walls) == pytest.approx(0.03, rel=0.15)  # measured 0.0310
     # a right window without events: the monocular answer, flagged
     empty = right.slice_index(0, 0)
     assert solver.solve(left, 0.0, 1.0, right_events=empty).status == "no_right_events"

@@ -134,7 +134,7 @@ def test_timestamp_images_match_naive(seed, tau_ref):
 
 @pytest.mark.parametrize("seed", [0, 1, 2, 3])
 @pytest.mark.parametrize("integer", [False, True])
-@pytest.mark.parametrize("normalize", [False, True])
+@pytest.mark.parametrize("normalize", [False, True, "soft"])
 @pytest.mark.parametrize("tau_refs", [(0.0, 1.0), (0.0, 0.5, 1.0), (0.3,)])
 def test_timestamp_loss_matches_naive(seed, integer, normalize, tau_refs):
     x, y, tau, pol, u, v = _window(seed, integer=integer)
@@ -251,7 +251,7 @@ def _assert_no_crossing(x, y, tau, u, v, tau_refs, h):
 
 
 @pytest.mark.parametrize("seed", [0, 1])
-@pytest.mark.parametrize("normalize", [False, True])
+@pytest.mark.parametrize("normalize", [False, True, "soft"])
 @pytest.mark.parametrize("tau_refs", [(0.0, 1.0), (0.0, 0.5, 1.0)])
 @pytest.mark.parametrize("eps", [1e-9, 0.05])
 def test_timestamp_loss_gradient_finite_differences(seed, normalize, tau_refs, eps):
@@ -299,7 +299,7 @@ def test_gradient_one_sided_at_integer_coordinates():
 
 
 @settings(max_examples=25, deadline=None)
-@given(seed=st.integers(0, 2**31 - 1), normalize=st.booleans(), n=st.integers(1, 60))
+@given(seed=st.integers(0, 2**31 - 1), normalize=st.sampled_from([False, True, "soft"]), n=st.integers(1, 60))
 def test_event_order_does_not_matter(seed, normalize, n):
     x, y, tau, pol, u, v = _window(seed, n=n)
     perm = np.random.default_rng(seed + 1).permutation(n)
@@ -347,3 +347,26 @@ def test_true_flow_beats_perturbed_flow(seed, u, v, angle, size, normalize):
     true = loss(u, v)
     wrong = loss(u + size * np.cos(angle), v + size * np.sin(angle))
     assert true < wrong
+
+
+def test_linear_field_equals_flow_then_chain_rule():
+    rng = np.random.default_rng(11)
+    n, shape, k = 2000, (40, 50), 7
+    x, y = rng.uniform(-2, 52, n), rng.uniform(-2, 42, n)
+    tau = np.sort(rng.random(n))
+    pol = rng.integers(0, 2, n).astype(np.int64)
+    theta = rng.normal(0, 2, k)
+    iu = rng.integers(0, k, (n, 3)).astype(np.int64)
+    iv = rng.integers(0, k, (n, 2)).astype(np.int64)
+    wu, wv = rng.random((n, 3)), rng.normal(size=(n, 2))
+    u = (wu * theta[iu]).sum(axis=1)
+    v = (wv * theta[iv]).sum(axis=1)
+    loss = TimestampLoss(shape, (0.0, 0.5, 1.0), eps=0.05, normalize=True)
+    value, gu, gv = loss(x, y, tau, pol, u, v)
+    expected = np.zeros(k)
+    np.add.at(expected, iu, wu * gu[:, None])
+    np.add.at(expected, iv, wv * gv[:, None])
+    fused, grad = loss.linear_field(x, y, tau, pol, iu, wu, iv, wv, theta)
+    assert fused == pytest.approx(value, rel=1e-12)
+    np.testing.assert_allclose(grad, expected, rtol=1e-10, atol=1e-14)
+    assert grad.shape == (k,) and np.any(grad != 0)

@@ -4,7 +4,7 @@ from scipy.spatial.transform import Rotation
 
 from cmax.camera import PinholeCamera
 from cmax.loss_kernels import TimestampLoss
-from cmax.motion_models import RigidField, RotationField, rigid_flow_dense
+from cmax.motion_models import DenseRigidBasis, RigidField, RotationField, rigid_flow_dense
 from cmax.patch_model import PatchGrid
 
 CAM = PinholeCamera(200.0, 190.0, 90.0, 60.0, (120, 180))
@@ -107,3 +107,32 @@ def test_rigid_inverse_depth_is_bilinear_between_patch_centres_and_bad_input():
         field.point_inverse_depth(np.ones(5))
     with pytest.raises(ValueError, match="w must be 3"):
         RotationField(CAM, [1.0], [1.0]).flow([1.0, 2.0])
+
+
+def test_fused_rigid_loss_equals_flow_loss_vjp():
+    x, y, tau, pol = _events(seed=5)
+    grid = PatchGrid(CAM.sensor_size, 40.0, "bilinear")
+    field = RigidField(CAM, x, y, grid)
+    rng = np.random.default_rng(6)
+    w, v = np.array([0.01, -0.02, 0.015]), np.array([0.3, -0.1, 0.9])
+    rho = rng.uniform(0.5, 3.0, grid.grid_shape) / CAM.fx
+    loss = TimestampLoss(CAM.sensor_size, eps=0.05, normalize=False)
+    for scale in (1.0, 0.5):
+        u, vv = field.flow(w, v, rho)
+        value, gu, gv = loss(x * scale, y * scale, tau, pol, u * scale, vv * scale)
+        gw, gvel, grho = field.vjp(gu * scale, gv * scale)
+        fused = field.timestamp_loss(loss, x * scale, y * scale, tau, pol, w, v, rho, scale)
+        assert fused[0] == pytest.approx(value, rel=1e-12)
+        for a, b in zip(fused[1:], (gw, gvel, grho), strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12 * np.abs(b).max())
+    with pytest.raises(ValueError, match="rho must have"):
+        field.timestamp_loss(loss, x, y, tau, pol, w, v, np.ones(3))
+
+
+def test_dense_basis_equals_rigid_flow_dense():
+    rng = np.random.default_rng(7)
+    w, v = np.array([0.3, -0.5, 0.8]), np.array([0.4, 0.2, -0.6])
+    rho = rng.uniform(0.2, 1.0, CAM.sensor_size)
+    basis = DenseRigidBasis(CAM)
+    np.testing.assert_allclose(basis.flow(w), rigid_flow_dense(CAM, w), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(basis.flow(w, v, rho), rigid_flow_dense(CAM, w, v, rho), rtol=1e-12, atol=1e-12)

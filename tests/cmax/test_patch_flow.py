@@ -13,7 +13,7 @@ from cmax.loss_kernels import timestamp_images
 from cmax.objectives import iwe
 from cmax.patch_flow import PatchFlowConfig, PatchFlowSolver, solve_patch_flow
 from cmax.patch_model import PatchGrid
-from cmax.patch_scores import patch_scores
+from cmax.patch_scores import affine_patch_scores, constant_patch_scores, patch_scores
 from cmax.synthetic import make_window
 
 SHAPE = (260, 346)
@@ -53,7 +53,7 @@ def test_coarse_search_with_refinement(windows):
     win = windows["piecewise"]
     config = PatchFlowConfig(search_steps=5, search_refine_rounds=1)
     result = PatchFlowSolver(SHAPE, config).solve(win.events, win.t0_s, win.t1_s)
-    assert relative_aee(result, win) <= 0.09  # measured 5.7 % (default search: 5.1 %)
+    assert relative_aee(result, win) <= 0.09  # measured 4.9 % (default search: 6.0 %)
 
 
 def test_zero_motion_gives_zero_flow(solver, windows):
@@ -65,8 +65,11 @@ def test_zero_motion_gives_zero_flow(solver, windows):
 
 
 # Issue targets: piecewise and rotational flow <= 5 %, an object over a background <= 10 %.
-# Measured with the default configuration (seeds 3 and 7): piecewise 5.1 / 6.2 %, rotation 7.1 / 5.5 %,
-# object 7.8 / 8.6 %. The first two bounds guard against regressions until the target is met.
+# Measured with the default configuration (seeds 3 and 7): piecewise 6.0 / 6.3 %, rotation 6.9 / 5.1 %,
+# object 7.5 / 8.9 %; mean over seeds 0-7 (benchmarks/bench_solver.py --accuracy): translation 1.6 %,
+# piecewise 5.5 %, rotation 6.1 %, object 8.3 % (the configuration before the speed work: 1.3 / 6.0 /
+# 6.9 / 8.4 %; another dither seed moves these means by about 0.2). The first two bounds guard against
+# regressions until the target is met.
 @pytest.mark.parametrize("scene,bound", [("piecewise", 0.09), ("rotation", 0.09), ("object", 0.10)])
 def test_multi_motion_scenes_regression_bounds(solver, windows, scene, bound):
     win = windows[scene]
@@ -126,6 +129,7 @@ def test_sensor_size_mismatch_is_an_error(windows):
 @pytest.mark.parametrize("kwargs", [
     {"model": "spline"}, {"patch_size": 0}, {"level_scales": (0.5, 1.0)}, {"level_scales": (0, 0.25, 0.5, 1)},
     {"tau_refs": ()}, {"max_iter": (10,)}, {"eps": -1.0}, {"smooth_eps": 0.0}, {"canvas_margin_px": -1},
+    {"final_min_diff_px": -1.0}, {"propagation_min_diff_px": -0.5},
 ])
 def test_config_validation(kwargs):
     with pytest.raises(ValueError):
@@ -209,7 +213,83 @@ def test_real_recording_lowers_the_loss_and_sharpens(solver):
         before = gaussian_filter(iwe(window.x, window.y, tau, 0 * u, 0 * v, 0.5, SHAPE), 1.0)
         after = gaussian_filter(iwe(window.x, window.y, tau, u, v, 0.5, SHAPE), 1.0)
         contrast.append(after.var() / before.var())
-    # measured over all 79 windows: loss lower on every one (by 5-21 %), smoothed contrast higher on
-    # 75 of 79, never lower than 0.978 of the zero-flow contrast
+    # measured over all 79 windows: loss lower on 76 (by 5-21 %; on three the solution gains 1.8-4.8 %,
+    # under min_improvement, and is reported as no motion), smoothed contrast higher on 71 of 79, never
+    # lower than 0.980 of the zero-flow contrast (before the speed work: loss lower on all 79 by 5-21 %,
+    # contrast higher on 75, never below 0.978)
     assert min(contrast) > 0.98
     assert np.median(contrast) > 1.0
+
+
+def test_constant_patch_scores_equal_patch_scores_of_constant_fields():
+    rng = np.random.default_rng(4)
+    n, shape = 500, (30, 40)
+    x, y = rng.uniform(-1, 41, n), rng.uniform(-1, 31, n)
+    tau, pol, owner = rng.uniform(0, 1, n), rng.integers(0, 2, n), rng.integers(0, 6, n)
+    flows = rng.normal(0, 3, (5, 2))
+    ones = np.ones(n)
+    expected = patch_scores(x, y, tau, pol, flows[:, :1] * ones, flows[:, 1:] * ones, owner, 6, shape, 0.05)
+    got = constant_patch_scores(x, y, tau, pol, flows, owner, 6, shape, 0.05)
+    np.testing.assert_array_equal(got, expected)
+    assert got.shape == (5, 6) and np.all(got.sum(axis=1) > 0)
+    with pytest.raises(ValueError, match="flows must be"):
+        constant_patch_scores(x, y, tau, pol, np.zeros((2, 3)), owner, 6, shape, 0.05)
+
+
+def test_affine_patch_scores_equal_patch_scores_of_the_family():
+    rng = np.random.default_rng(5)
+    n, shape = 400, (30, 40)
+    x, y = rng.uniform(-1, 41, n), rng.uniform(-1, 31, n)
+    tau, pol, owner = rng.uniform(0, 1, n), rng.integers(0, 2, n), rng.integers(0, 4, n)
+    bu, bv = rng.normal(0, 1, n), rng.normal(0, 1, n)
+    du, dv = rng.normal(0, 2, (3, n)), rng.normal(0, 2, (3, n))
+    coefs = np.array([0.0, 0.5, 2.0])
+    got = affine_patch_scores(x, y, tau, pol, bu, bv, du, dv, coefs, 0.5, owner, 4, shape, 0.05)
+    assert got.shape == (3, 3, 4)
+    for d in range(3):
+        u = (bu[None] + coefs[:, None] * du[d][None]) * 0.5
+        v = (bv[None] + coefs[:, None] * dv[d][None]) * 0.5
+        np.testing.assert_array_equal(got[d], patch_scores(x, y, tau, pol, u, v, owner, 4, shape, 0.05))
+    with pytest.raises(ValueError, match="dir_u"):
+        affine_patch_scores(x, y, tau, pol, bu, bv, du[:, :10], dv, coefs, 0.5, owner, 4, shape, 0.05)
+
+
+@pytest.mark.parametrize("shape,size", [((260, 346), 16.0), ((50, 70), 32.0), ((20, 20), 64.0)])
+def test_bilinear_sampler_matches_its_numpy_definition(shape, size):
+    rng = np.random.default_rng(6)
+    grid = PatchGrid(shape, size, "bilinear")
+    gh, gw = grid.grid_shape
+    x = np.concatenate([rng.uniform(-3, shape[1] + 3, 500), [0.0, shape[1] - 1.0]])
+    y = np.concatenate([rng.uniform(-3, shape[0] + 3, 500), [shape[0] - 1.0, 0.0]])
+    x0, x1, fx = grid._axis_weights(x, gw)
+    y0, y1, fy = grid._axis_weights(y, gh)
+    sampler = grid.sampler(x, y)
+    np.testing.assert_array_equal(sampler.idx, np.stack([y0 * gw + x0, y0 * gw + x1, y1 * gw + x0, y1 * gw + x1], 1))
+    expected = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], 1)
+    np.testing.assert_array_equal(sampler.wts, expected)
+    np.testing.assert_allclose(sampler.wts.sum(axis=1), 1.0)
+
+
+def test_final_level_moves_only_the_patches_at_motion_boundaries(windows):
+    win = windows["piecewise"]
+    ev = win.events
+    solver = PatchFlowSolver(SHAPE)
+    grid = PatchGrid(SHAPE, 16.0, "bilinear")
+    tau = (ev.t - win.t0_s) / (win.t1_s - win.t0_s)
+    pol = (ev.p <= 0).astype(np.int64)
+    level = solver._make_level(grid, 1.0, ev.x.astype(np.float64), ev.y.astype(np.float64), tau, pol, None)
+    level.index = 3
+    gh, gw = grid.grid_shape
+    # a field with one vertical motion boundary between patch columns 9 and 10
+    params = np.zeros((2, gh, gw))
+    params[:, :, :10] = np.array([8.0, -5.0])[:, None, None]
+    params[:, :, 10:] = np.array([-6.0, 4.0])[:, None, None]
+    out, iterations = solver._minimize_boundaries(level, params, [0])
+    moved = np.any(out != params, axis=0)
+    assert iterations > 0 and moved.any()
+    # active: columns 9 and 10 (the boundary) and their neighbours 8 and 11; nothing else moves
+    assert not moved[:, :8].any() and not moved[:, 12:].any()
+    assert moved[:, 9:11].any()
+    # a smooth field has no boundary: nothing to do
+    smooth, iterations = solver._minimize_boundaries(level, np.broadcast_to(params[:, :, :1], params.shape).copy(), [0])
+    assert iterations == 0 and np.all(smooth == params[:, :, :1])
