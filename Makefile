@@ -5,7 +5,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: venv test demo lint bench clean
+.PHONY: venv test demo demo-quick lint bench clean
 
 venv: $(STAMP)
 
@@ -19,8 +19,10 @@ test: $(STAMP)
 	$(PY) -m pytest -q
 
 demo: $(STAMP)
-	$(VENV)/bin/cmax solve tests/data/davis346_sample.npz --sensor-size 260 346 --window-ms 30 --jobs 2 \
-		--out demo_out/davis346_flow.h5 --overwrite --figure demo_out/davis346_before_after.png
+	$(VENV)/bin/cmax demo --out demo_out
+
+demo-quick: $(STAMP)
+	$(VENV)/bin/cmax demo --quick --out demo_out
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

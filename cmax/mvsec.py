@@ -315,6 +315,17 @@ class MvsecData:
             raise ValueError(f"window end {t1_s} is before its start {t0_s}")
         return self.events(self.search_time(t0_s), self.search_time(t1_s))
 
+    def count_windows(self, count: int) -> list[tuple[float, float, int, int]]:
+        """Consecutive windows of ``count`` events, ``[k count, (k + 1) count)`` for every whole window
+        (the remainder at the end is left out), as ``(t0_s, t1_s, e0, e1)`` with ``t0_s`` / ``t1_s`` the
+        times of the window's first and last event (the span :class:`learned.dataset.EventWindowDataset`
+        gives a sample of ``count`` events)."""
+        count = int(count)
+        if count < 2:
+            raise ValueError(f"count must be >= 2 events, got {count}")
+        return [(self._time_at(k * count), self._time_at((k + 1) * count - 1), k * count, (k + 1) * count)
+                for k in range(self.num_events // count)]
+
     def frame_windows(self, dt: int = 1, step: int = 1, start: int = 0,
                       stop: int | None = None) -> list[tuple[float, float, int, int]]:
         """Windows from grayscale frame ``i`` to frame ``i + dt``, for ``i = start, start+step, ...``.

@@ -36,6 +36,7 @@ import torch
 from torch.utils.data import Dataset
 
 from cmax.mvsec import MvsecData
+from cmax.result_file import read_result, read_window_flow
 
 from .ops import offsets_from_sizes
 from .volume import event_volume
@@ -53,6 +54,16 @@ class EventWindowDataset(Dataset):
         num_bins: B of the volume. seed: non-negative integer for every draw.
         camera: "left" or "right". random_crop: a random crop per sample instead of the central one.
         random_start: a random start offset per sample within each file's slack.
+        random_flip: mirror each sample left-right and / or up-down, each with probability 1/2 (the
+            crop's x -> w - 1 - x, y -> h - 1 - y; the flow the loss sees flips with it): the training
+            data then hold every motion and its mirror images, so a network cannot lower the loss by
+            predicting the data's mean motion whatever its input.
+        teacher_files: optional, one result file per data file (same order) of ``cmax solve DATA
+            --window-events num_events``: the CMax solver's flow on the windows ``[k N, (k + 1) N)``;
+            each sample then also holds ``teacher`` (2, h, w), that flow over the sample's window in
+            pixels, cropped and mirrored with the sample (no ground truth: the classical solver's
+            estimate, used to bootstrap training; see :func:`learned.losses.teacher_loss`). With
+            ``random_start`` a sample starts up to one window after window k; it takes window k's flow.
 
     Raises:
         FileNotFoundError: a file does not exist.
@@ -62,7 +73,8 @@ class EventWindowDataset(Dataset):
 
     def __init__(self, files: str | os.PathLike | Sequence[str | os.PathLike], num_events: int = 30000,
                  crop: tuple[int, int] = (256, 256), num_bins: int = 9, seed: int = 0, camera: str = "left",
-                 random_crop: bool = False, random_start: bool = False) -> None:
+                 random_crop: bool = False, random_start: bool = False, random_flip: bool = False,
+                 teacher_files: Sequence[str | os.PathLike] | None = None) -> None:
         if isinstance(files, (str, os.PathLike)):
             files = [files]
         self.files = [Path(f) for f in files]
@@ -83,6 +95,7 @@ class EventWindowDataset(Dataset):
         self.camera = camera
         self.random_crop = bool(random_crop)
         self.random_start = bool(random_start)
+        self.random_flip = bool(random_flip)
         self.epoch = 0
         sizes, counts, slack = [], [], []
         for path in self.files:
@@ -105,6 +118,14 @@ class EventWindowDataset(Dataset):
             counts.append(k)
             slack.append(n - k * self.num_events)
         self.sensor_sizes = sizes
+        self.teacher_files = None
+        if teacher_files is not None:
+            self.teacher_files = [Path(t) for t in teacher_files]
+            if len(self.teacher_files) != len(self.files):
+                raise ValueError(f"EventWindowDataset: {len(self.teacher_files)} teacher files for {len(self.files)} "
+                                 "data files (give one per data file, in the same order)")
+            for path, tpath, k, size in zip(self.files, self.teacher_files, counts, sizes, strict=True):
+                _check_teacher(tpath, path, self.num_events, k, size)
         self._counts = np.asarray(counts, dtype=np.int64)
         self._slack = np.asarray(slack, dtype=np.int64)
         self._cum = np.concatenate([[0], np.cumsum(self._counts)])
@@ -133,6 +154,14 @@ class EventWindowDataset(Dataset):
         if r is None:
             r = self._readers[f] = MvsecData(self.files[f], self.camera)
         return r
+
+    def flips(self, index: int) -> tuple[bool, bool]:
+        """(mirror x, mirror y) of sample ``index`` (both False without ``random_flip``)."""
+        if not self.random_flip:
+            return False, False
+        rng = np.random.default_rng([self.seed, self.epoch, int(index), 1])
+        fx, fy = rng.integers(0, 2, size=2)
+        return bool(fx), bool(fy)
 
     def locate(self, index: int) -> tuple[int, int, tuple[int, int]]:
         """(file index, first event index, crop origin (x0, y0)) of sample ``index``."""
@@ -169,11 +198,25 @@ class EventWindowDataset(Dataset):
         ys = ev.y.astype(np.float32) - np.float32(y0)
         keep = (xs >= 0) & (xs <= cw - 1) & (ys >= 0) & (ys <= ch - 1)
         xs, ys = xs[keep], ys[keep]
+        flip_x, flip_y = self.flips(index)
+        if flip_x:
+            xs = np.float32(cw - 1) - xs
+        if flip_y:
+            ys = np.float32(ch - 1) - ys
         t = ev.t[keep]
         p = ev.p[keep]
         x_t, y_t = torch.from_numpy(xs), torch.from_numpy(ys)
         t_t, p_t = torch.from_numpy(t.copy()), torch.from_numpy(p.copy())
         volume = event_volume(x_t, y_t, t_t, p_t, self.num_bins, ch, cw, t0_s=t0, t1_s=t1)
+        extra = {}
+        if self.teacher_files is not None:
+            k = int(index if index >= 0 else index + len(self)) - int(self._cum[f])
+            flow = read_window_flow(self.teacher_files[f], k)[:, y0:y0 + ch, x0:x0 + cw] * np.float32(t1 - t0)
+            if flip_x:
+                flow = flow[:, :, ::-1] * np.array([-1, 1], dtype=np.float32).reshape(2, 1, 1)
+            if flip_y:
+                flow = flow[:, ::-1, :] * np.array([1, -1], dtype=np.float32).reshape(2, 1, 1)
+            extra["teacher"] = torch.from_numpy(np.ascontiguousarray(flow, dtype=np.float32))
         tau = ((t - t0) / (t1 - t0)).astype(np.float32)
         return {
             "volume": volume,
@@ -185,17 +228,38 @@ class EventWindowDataset(Dataset):
             "t0_s": t0,
             "t1_s": t1,
             "crop_origin": torch.tensor([x0, y0], dtype=torch.int64),
+            "flipped": torch.tensor([flip_x, flip_y], dtype=torch.bool),
             "file_index": f,
             "start": start,
+            **extra,
         }
 
     def __repr__(self) -> str:
         return (f"EventWindowDataset({len(self.files)} files, {len(self)} samples, num_events={self.num_events}, "
                 f"crop={self.crop}, num_bins={self.num_bins}, random_crop={self.random_crop}, "
-                f"random_start={self.random_start}, seed={self.seed})")
+                f"random_start={self.random_start}, random_flip={self.random_flip}, seed={self.seed})")
 
 
 _EVENT_KEYS = ("x", "y", "tau", "pol", "p")
+
+
+def _check_teacher(tpath: Path, data_path: Path, num_events: int, count: int, size) -> None:
+    """A teacher result file must be ``cmax solve data_path --window-events num_events`` (ValueError)."""
+    try:
+        r = read_result(tpath, load_flow=False)
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"EventWindowDataset: teacher file {tpath}: {exc}") from exc
+    a = r.attrs
+    if a.get("windowing") != "events" or int(a.get("window_events", -1)) != num_events:
+        raise ValueError(f"EventWindowDataset: teacher file {tpath} holds windows "
+                         f"{a.get('windowing')!r} / {a.get('window_events')} events; expected windows of "
+                         f"num_events={num_events} events (cmax solve {data_path} --window-events {num_events})")
+    if len(r) < count or tuple(r.sensor_size) != tuple(size):
+        raise ValueError(f"EventWindowDataset: teacher file {tpath} has {len(r)} windows of {r.sensor_size}; "
+                         f"{data_path} needs {count} of {tuple(size)}")
+    src = a.get("source_file")
+    if src is not None and Path(src).name != data_path.name:
+        raise ValueError(f"EventWindowDataset: teacher file {tpath} was solved on {src}, not {data_path}")
 
 
 def collate_event_windows(samples: Sequence[dict]) -> dict:
@@ -215,6 +279,10 @@ def collate_event_windows(samples: Sequence[dict]) -> dict:
     out["t0_s"] = torch.tensor([s["t0_s"] for s in samples], dtype=torch.float64)
     out["t1_s"] = torch.tensor([s["t1_s"] for s in samples], dtype=torch.float64)
     out["crop_origin"] = torch.stack([s["crop_origin"] for s in samples])
+    if all("teacher" in s for s in samples):
+        out["teacher"] = torch.stack([s["teacher"] for s in samples])
+    if all("flipped" in s for s in samples):
+        out["flipped"] = torch.stack([s["flipped"] for s in samples])
     out["file_index"] = torch.tensor([s["file_index"] for s in samples], dtype=torch.int64)
     out["start"] = torch.tensor([s["start"] for s in samples], dtype=torch.int64)
     return out

@@ -35,7 +35,7 @@ from torch.nn import functional as F
 
 from .torch_loss import timestamp_loss
 
-__all__ = ["charbonnier_smoothness_torch", "flow_loss", "sample_flow_at_events", "upsample_flow"]
+__all__ = ["charbonnier_smoothness_torch", "flow_loss", "sample_flow_at_events", "teacher_loss", "upsample_flow"]
 
 
 def charbonnier_smoothness_torch(flow: Tensor, eps: float = 1e-3, normalize: bool = False) -> Tensor:
@@ -113,7 +113,8 @@ def sample_flow_at_events(flow: Tensor, x: Tensor, y: Tensor, offsets: Tensor | 
 def flow_loss(flows: Sequence[Tensor], events_batch: Mapping[str, Tensor], num_bins: int | None = None, *,
               lambda_smooth: float = 1.0, smooth_eps: float = 1e-3, smooth_normalize: bool = True,
               scale_weights: Sequence[float] | None = None, tau_refs: Sequence[float] = (0.0, 1.0),
-              eps: float = 1e-9, normalize: bool = True, backend: str = "auto") -> dict[str, Tensor]:
+              eps: float = 1e-9, normalize: bool | str = True, canvas_margin_px: int = 0,
+              backend: str = "auto") -> dict[str, Tensor]:
     """The multi-scale unsupervised loss of a batch (see the module docstring).
 
     Args:
@@ -126,7 +127,16 @@ def flow_loss(flows: Sequence[Tensor], events_batch: Mapping[str, Tensor], num_b
         num_bins: the volume's B (px per window = px per bin x (B - 1)); default from ``volume``.
         lambda_smooth: lambda_1 (the paper: 1.0). smooth_eps: Charbonnier eps. smooth_normalize: mean
             instead of sum (see the module docstring). scale_weights: per scale (default all 1).
-        tau_refs, eps, normalize, backend: passed to :func:`learned.torch_loss.timestamp_loss`.
+        tau_refs, eps, backend: passed to :func:`learned.torch_loss.timestamp_loss`.
+        normalize: ``True`` / ``"touched"``: each reference's sum divided by its number of cells with
+            weight (the paper); ``"soft"``: divided by the soft cell count (:mod:`cmax.loss_kernels`);
+            ``False`` / ``"none"``: the plain sum; ``"zero_flow"``: each sample's
+            loss divided by its own loss at zero flow (a constant per sample: the loss reads as the
+            fraction of the zero-flow loss, and its gradient is not distorted by a count that changes
+            with the flow).
+        canvas_margin_px: splat the warped events into a canvas larger than the image by this margin on
+            every side, so that no flow lowers the loss by pushing events out of the image (the
+            solver's guard, :mod:`cmax.patch_flow`); 0 keeps the image (the paper).
 
     Returns:
         ``{"loss": total, "timestamp": sum over scales, "smooth": lambda-weighted sum over scales,
@@ -155,6 +165,26 @@ def flow_loss(flows: Sequence[Tensor], events_batch: Mapping[str, Tensor], num_b
     x, y, tau, pol = (t.to(device) for t in (x, y, tau, pol))
     offsets = torch.as_tensor(events_batch["offsets"], dtype=torch.int64).to(device)
     per_window = float(int(num_bins) - 1)
+    modes = {True: "touched", False: "none", "touched": "touched", "none": "none", "soft": "soft",
+             "zero_flow": "zero_flow"}
+    if not isinstance(normalize, (bool, str)) or normalize not in modes:
+        raise ValueError(f"normalize must be True, False, 'touched', 'soft', 'none' or 'zero_flow', got "
+                         f"{normalize!r}")
+    mode = modes[normalize]
+    margin = int(canvas_margin_px)
+    if margin < 0:
+        raise ValueError(f"canvas_margin_px must be >= 0, got {canvas_margin_px}")
+    canvas = (size[0] + 2 * margin, size[1] + 2 * margin)
+    xc, yc = (x + margin, y + margin) if margin else (x, y)
+
+    def time_loss(u, v, reduction):
+        return timestamp_loss(xc, yc, tau, pol, u, v, canvas[0], canvas[1], offsets, tau_refs, eps,
+                              "none" if mode == "zero_flow" else mode, reduction, backend)
+
+    if mode == "zero_flow":
+        with torch.no_grad():
+            zero = x.new_zeros(x.shape[0], dtype=finest.dtype)
+            base = time_loss(zero, zero, "none").clamp(min=1e-12)
     out: dict[str, Tensor] = {}
     total_time = finest.new_zeros(())
     total_smooth = finest.new_zeros(())
@@ -163,8 +193,8 @@ def flow_loss(flows: Sequence[Tensor], events_batch: Mapping[str, Tensor], num_b
             raise ValueError(f"flow {s} has shape {tuple(flow.shape)}; expected ({finest.shape[0]}, 2, h, w)")
         full = upsample_flow(flow, size)
         uv = sample_flow_at_events(full, x, y, offsets) * per_window
-        lt = timestamp_loss(x, y, tau, pol, uv[:, 0].contiguous(), uv[:, 1].contiguous(), size[0], size[1],
-                            offsets, tau_refs, eps, normalize, "mean", backend)
+        u, v = uv[:, 0].contiguous(), uv[:, 1].contiguous()
+        lt = (time_loss(u, v, "none") / base).mean() if mode == "zero_flow" else time_loss(u, v, "mean")
         ls = charbonnier_smoothness_torch(flow, smooth_eps, smooth_normalize).mean()
         out[f"timestamp_{s}"] = lt
         out[f"smooth_{s}"] = ls
@@ -174,3 +204,34 @@ def flow_loss(flows: Sequence[Tensor], events_batch: Mapping[str, Tensor], num_b
     out["smooth"] = total_smooth
     out["loss"] = total_time + total_smooth
     return out
+
+
+def teacher_loss(flows: Sequence[Tensor], events_batch: Mapping[str, Tensor], num_bins: int,
+                 eps: float = 1e-2) -> Tensor:
+    """Distance of the network's flows to a teacher flow at the events: the mean over scales of the
+    mean over events of the Charbonnier ``sqrt(d^2 + eps^2)`` of each component's difference, in pixels
+    per window.
+
+    The teacher (``events_batch["teacher"]``, (B, 2, H, W) px per window, from
+    :class:`learned.dataset.EventWindowDataset` with ``teacher_files``) is the CMax solver's flow of the
+    same events: no ground truth enters. It bootstraps training: the timestamp loss of these scenes
+    has local minima near zero flow that gradient descent from a random network does not leave (the
+    classical solver escapes them with its global search), while from a flow near the solver's the
+    timestamp loss alone keeps the network there (measured: learned/train.py's module docstring).
+    """
+    if "teacher" not in events_batch:
+        raise KeyError("teacher_loss: events_batch has no 'teacher' (use EventWindowDataset(teacher_files=...))")
+    finest = flows[-1]
+    size = (int(finest.shape[2]), int(finest.shape[3]))
+    teacher = events_batch["teacher"].to(finest.device, finest.dtype)
+    if teacher.shape != (finest.shape[0], 2, *size):
+        raise ValueError(f"teacher has shape {tuple(teacher.shape)}, expected {(finest.shape[0], 2, *size)}")
+    x, y = events_batch["x"].to(finest.device), events_batch["y"].to(finest.device)
+    offsets = torch.as_tensor(events_batch["offsets"], dtype=torch.int64).to(finest.device)
+    target = sample_flow_at_events(teacher, x, y, offsets)
+    total = finest.new_zeros(())
+    for flow in flows:
+        uv = sample_flow_at_events(upsample_flow(flow, size), x, y, offsets) * float(int(num_bins) - 1)
+        d = uv - target
+        total = total + torch.sqrt(d * d + float(eps) ** 2).mean()
+    return total / len(flows)

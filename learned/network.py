@@ -54,10 +54,10 @@ class _ResidualBlock(nn.Module):
 
 
 class _DecoderStage(nn.Module):
-    def __init__(self, in_channels: int, out_channels: int) -> None:
+    def __init__(self, in_channels: int, out_channels: int, head_channels: int = 2) -> None:
         super().__init__()
         self.conv = nn.Conv2d(in_channels, out_channels, 3, padding=1)
-        self.flow = nn.Conv2d(out_channels, 2, 1)
+        self.flow = nn.Conv2d(out_channels, head_channels, 1)  # the per-scale prediction (named for the flow net)
 
     def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
         x = F.relu(self.conv(F.interpolate(x, scale_factor=2.0, mode="nearest")))
@@ -78,6 +78,9 @@ class FlowNet(nn.Module):
     ``forward(volume)``: volume (N, B, H, W) float, H and W divisible by 16; returns the list of four
     flows (N, 2, H / 2^k, W / 2^k) for k = 3, 2, 1, 0 (coarse to fine), px per bin of their own grid.
     """
+
+    head_channels = 2
+    """Channels predicted at every decoder scale (2: the flow; a subclass may predict another quantity)."""
 
     def __init__(self, num_bins: int = 9, base_channels: int = 64, *, width: str | None = None,
                  num_residual: int = 2, max_flow_px_per_bin: float | None = None, seed: int = 0) -> None:
@@ -108,9 +111,10 @@ class FlowNet(nn.Module):
         skips = enc[::-1]  # 8c, 4c, 2c, c: the encoder outputs from coarse to fine
         self.decoder = nn.ModuleList()
         cin = 8 * c
+        hc = self.head_channels
         for k, cout in enumerate(dec):
-            self.decoder.append(_DecoderStage(cin + skips[k], cout))
-            cin = cout + 2  # features + the predicted flow
+            self.decoder.append(_DecoderStage(cin + skips[k], cout, hc))
+            cin = cout + hc  # features + the predicted flow
         self.reset_parameters(seed)
 
     def reset_parameters(self, seed: int = 0) -> None:
@@ -148,12 +152,20 @@ class FlowNet(nn.Module):
 
     def forward(self, volume: Tensor) -> list[Tensor]:
         self._check(volume)
+        return self.decode(*self.encode(volume))
+
+    def encode(self, volume: Tensor) -> tuple[Tensor, list[Tensor]]:
+        """(bottleneck (N, 8c, H/16, W/16) after the residual blocks, encoder skips fine to coarse); no
+        input check (``forward`` does it)."""
         skips = []
         x = volume
         for conv in self.encoder:
             x = F.relu(conv(x))
             skips.append(x)
-        x = self.residual(x)
+        return self.residual(x), skips
+
+    def decode(self, x: Tensor, skips: list[Tensor]) -> list[Tensor]:
+        """The decoder's per-scale predictions (coarse to fine) from :meth:`encode`'s output."""
         flows = []
         for k, stage in enumerate(self.decoder):
             x, raw = stage(torch.cat([x, skips[3 - k]], dim=1))

@@ -14,8 +14,9 @@ Definitions (see the ``cmax.loss_kernels`` docstring for the full statement):
 * ``u``, ``v``: (N,) per-event flow in **pixels per window**; the warp is
   ``x' = x + (tau_ref - tau) u`` (eq. 4);
 * per sample, ``L = sum_refs sum_q (T_+(q)^2 + T_-(q)^2) / Z_ref`` with ``T = St / (S1 + eps)`` (eq. 5)
-  and ``Z_ref`` the number of (pixel, polarity) cells with weight when ``normalize`` (held constant in
-  the gradient), else 1.
+  and ``Z_ref`` per ``normalize``: 1 (``False`` / ``"none"``), the number of (pixel, polarity) cells with
+  weight (``True`` / ``"touched"``, held constant in the gradient), or the soft cell count
+  ``sum_q S1 / (S1 + eps)`` (``"soft"``, differentiated).
 
 A batch is the concatenation of its samples' events with ``offsets`` (B + 1,) int64: sample ``b`` owns
 events ``offsets[b]:offsets[b + 1]`` (``offsets[0] = 0``, ``offsets[B] = N``; empty samples allowed,
@@ -35,7 +36,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from cmax.loss_kernels import TimestampLoss
+from cmax.loss_kernels import TimestampLoss, normalize_mode
 
 __all__ = [
     "NumbaTimestampLoss",
@@ -52,16 +53,16 @@ _REDUCTIONS = ("mean", "sum", "none")
 _local = threading.local()  # one workspace (TimestampLoss) per thread and setting: not thread-safe
 
 
-def _kernel(height: int, width: int, tau_refs: Sequence[float], eps: float, normalize: bool) -> TimestampLoss:
+def _kernel(height: int, width: int, tau_refs: Sequence[float], eps: float, normalize: str) -> TimestampLoss:
     cache = getattr(_local, "kernels", None)
     if cache is None:
         cache = _local.kernels = {}
-    key = (height, width, tuple(float(t) for t in tau_refs), float(eps), bool(normalize))
+    key = (height, width, tuple(float(t) for t in tau_refs), float(eps), normalize_mode(normalize))
     k = cache.get(key)
     if k is None:
         if len(cache) >= 16:  # bounded: drop the oldest setting
             cache.pop(next(iter(cache)))
-        k = cache[key] = TimestampLoss((height, width), key[2], eps, normalize)
+        k = cache[key] = TimestampLoss((height, width), key[2], eps, key[4])
     return k
 
 
@@ -91,7 +92,7 @@ def _np64(t: Tensor, name: str) -> np.ndarray:
 @torch.library.custom_op(_OP_NAME, mutates_args=())
 def _timestamp_loss_raw(x: Tensor, y: Tensor, tau: Tensor, pol: Tensor, u: Tensor, v: Tensor, offsets: Tensor,
                         height: int, width: int, tau_refs: list[float], eps: float,
-                        normalize: bool, want_grad: bool = True) -> tuple[Tensor, Tensor, Tensor]:
+                        normalize: str, want_grad: bool = True) -> tuple[Tensor, Tensor, Tensor]:
     """Per-sample losses (B,) and the per-event gradient (dL_b/du_i, dL_b/dv_i) (N,) each, where b is
     the sample of event i; all in ``u``'s dtype and device (computed in float64 on CPU). With
     ``want_grad=False`` the kernel skips the gradient pass and the gradients returned are zeros."""
@@ -253,7 +254,7 @@ def _as_offsets(offsets, n: int, device) -> Tensor:
 def batched_timestamp_loss_op(x: Tensor, y: Tensor, tau: Tensor, pol: Tensor, u: Tensor, v: Tensor,
                               offsets: Tensor | Sequence[int] | None, height: int, width: int,
                               tau_refs: Sequence[float] = (0.0, 1.0), eps: float = 1e-9,
-                              normalize: bool = True, reduction: str = "mean") -> Tensor:
+                              normalize: bool | str = True, reduction: str = "mean") -> Tensor:
     """The timestamp loss of a batch of windows through the numba kernel (differentiable in u, v).
 
     Args:
@@ -262,7 +263,8 @@ def batched_timestamp_loss_op(x: Tensor, y: Tensor, tau: Tensor, pol: Tensor, u:
             copied, so prefer :func:`learned.torch_loss.timestamp_loss_torch` there).
         offsets: (B + 1,) int64 sample boundaries (:func:`offsets_from_sizes`), or None for one sample.
         height, width: image size in pixels. tau_refs: reference times in [0, 1] (eq. 8: 0 and 1).
-        eps: denominator offset of T. normalize: divide by the number of cells with weight.
+        eps: denominator offset of T. normalize: ``True`` / ``"touched"`` (divide by the number of cells
+            with weight), ``False`` / ``"none"``, or ``"soft"`` (the soft cell count; module docstring).
         reduction: ``"mean"`` (default) or ``"sum"`` of the per-sample losses, or ``"none"`` (B,).
 
     Returns:
@@ -273,13 +275,14 @@ def batched_timestamp_loss_op(x: Tensor, y: Tensor, tau: Tensor, pol: Tensor, u:
     _check_inputs(x, y, tau, pol, u, v, offs, height, width, tau_refs, eps)
     want_grad = torch.is_grad_enabled() and (u.requires_grad or v.requires_grad)
     losses, _, _ = _timestamp_loss_raw(x, y, tau, pol, u, v, offs, int(height), int(width),
-                                       [float(t) for t in tau_refs], float(eps), bool(normalize), want_grad)
+                                       [float(t) for t in tau_refs], float(eps), normalize_mode(normalize),
+                                       want_grad)
     return reduce_losses(losses, reduction)
 
 
 def timestamp_loss_op(x: Tensor, y: Tensor, tau: Tensor, pol: Tensor, u: Tensor, v: Tensor, height: int,
                       width: int, tau_refs: Sequence[float] = (0.0, 1.0), eps: float = 1e-9,
-                      normalize: bool = True) -> Tensor:
+                      normalize: bool | str = True) -> Tensor:
     """The timestamp loss of one window (a scalar tensor) through the numba kernel; see
     :func:`batched_timestamp_loss_op` for the arguments."""
     return batched_timestamp_loss_op(x, y, tau, pol, u, v, None, height, width, tau_refs, eps, normalize,
@@ -293,13 +296,13 @@ class NumbaTimestampLoss(torch.nn.Module):
     """
 
     def __init__(self, height: int, width: int, tau_refs: Sequence[float] = (0.0, 1.0), eps: float = 1e-9,
-                 normalize: bool = True, reduction: str = "mean") -> None:
+                 normalize: bool | str = True, reduction: str = "mean") -> None:
         super().__init__()
         if reduction not in _REDUCTIONS:
             raise ValueError(f"reduction must be one of {_REDUCTIONS}, got {reduction!r}")
         self.height, self.width = int(height), int(width)
         self.tau_refs = tuple(float(t) for t in tau_refs)
-        self.eps, self.normalize, self.reduction = float(eps), bool(normalize), reduction
+        self.eps, self.normalize, self.reduction = float(eps), normalize_mode(normalize), reduction
 
     def forward(self, x, y, tau, pol, u, v, offsets=None):
         return batched_timestamp_loss_op(x, y, tau, pol, u, v, offsets, self.height, self.width, self.tau_refs,

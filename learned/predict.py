@@ -53,6 +53,41 @@ def _input_range(n: int, centre: int, count: int) -> tuple[int, int]:
     return i0, i0 + count
 
 
+def window_input(data: MvsecData, t0_s: float, t1_s: float, count: int):
+    """The network input of the frame window ``[t0_s, t1_s)``: ``(status, events, (i0, i1))``, the ``count``
+    events centred on the window (fewer at the ends of the file). ``status`` is ``"ok"``,
+    ``"too_few_events"`` (fewer than 2; ``events`` is None) or ``"zero_duration"`` (the events or the
+    window span no time)."""
+    i0, i1 = _input_range(data.num_events, data.search_time(0.5 * (t0_s + t1_s)), count)
+    if i1 - i0 < 2:
+        return "too_few_events", None, (i0, i1)
+    ev = data.events(i0, i1)
+    if not float(ev.t[-1]) > float(ev.t[0]) or not t1_s > t0_s:
+        return "zero_duration", ev, (i0, i1)
+    return "ok", ev, (i0, i1)
+
+
+def check_predict_args(region: str, dt, out, data_file) -> tuple[int, Path, Path]:
+    """``(dt, out, data_file)`` checked (ValueError naming the argument): a known region, a positive whole
+    number of frames, an output that is not the input. Shared by the predictors."""
+    if region not in _REGIONS:
+        raise ValueError(f"region must be one of {_REGIONS}, got {region!r}")
+    if isinstance(dt, bool) or int(dt) != dt or int(dt) < 1:
+        raise ValueError(f"dt must be a positive number of frames, got {dt!r}")
+    out, data_file = Path(out), Path(data_file)
+    if out.resolve() == data_file.resolve():
+        raise ValueError("out must not be the input data file")
+    return int(dt), out, data_file
+
+
+def input_count(config: dict, num_events: int | None) -> int:
+    """Events per network input: ``num_events``, or the training config's (ValueError below 2)."""
+    count = int(config["num_events"] if num_events is None else num_events)
+    if count < 2:
+        raise ValueError(f"num_events must be >= 2, got {num_events}")
+    return count
+
+
 def predict(checkpoint: str | os.PathLike, data_file: str | os.PathLike, dt: int, out: str | os.PathLike, *,
             num_events: int | None = None, region: str = "crop", camera: str = "left", frame_step: int = 1,
             device: str = "cpu", progress: bool = True) -> Path:
@@ -73,22 +108,12 @@ def predict(checkpoint: str | os.PathLike, data_file: str | os.PathLike, dt: int
         learned.train.CheckpointError: a bad checkpoint. ValueError: bad arguments, a crop larger than
         the sensor. cmax.mvsec.MvsecFormatError: a data file that is not MVSEC-format.
     """
-    if region not in _REGIONS:
-        raise ValueError(f"region must be one of {_REGIONS}, got {region!r}")
-    if isinstance(dt, bool) or int(dt) != dt or int(dt) < 1:
-        raise ValueError(f"dt must be a positive number of frames, got {dt!r}")
-    dt = int(dt)
+    dt, out, data_file = check_predict_args(region, dt, out, data_file)
     ckpt = load_checkpoint(checkpoint)
     model = model_from_checkpoint(ckpt, checkpoint).to(device).eval()
     cfg = ckpt["config"]
     bins = int(ckpt["arch"]["num_bins"])
-    count = int(cfg["num_events"] if num_events is None else num_events)
-    if count < 2:
-        raise ValueError(f"num_events must be >= 2, got {num_events}")
-    out = Path(out)
-    data_file = Path(data_file)
-    if out.resolve() == data_file.resolve():
-        raise ValueError("out must not be the input data file")
+    count = input_count(cfg, num_events)
     data = MvsecData(data_file, camera).open()
     try:
         big_h, big_w = data.sensor_size
@@ -103,7 +128,6 @@ def predict(checkpoint: str | os.PathLike, data_file: str | os.PathLike, dt: int
             ch, cw, y0, x0 = big_h, big_w, 0, 0
             in_h, in_w = -(-big_h // 16) * 16, -(-big_w // 16) * 16
         windows = data.frame_windows(dt, step=frame_step)
-        n = data.num_events
         attrs = {"method": "learned_flow", "source_file": str(data_file.resolve()), "camera": camera,
                  "input_format": "mvsec", "windowing": "frames", "dt_frames": dt, "frame_step": int(frame_step),
                  "checkpoint": str(Path(checkpoint).resolve()), "checkpoint_step": int(ckpt["step"]),
@@ -118,19 +142,12 @@ def predict(checkpoint: str | os.PathLike, data_file: str | os.PathLike, dt: int
                                                       unit="window", dynamic_ncols=True)):
                 start = time.perf_counter()
                 flow = np.zeros((2, big_h, big_w), dtype=np.float32)
-                centre = data.search_time(0.5 * (t0 + t1))
-                i0, i1 = _input_range(n, centre, count)
+                status, ev, (i0, i1) = window_input(data, t0, t1, count)
                 extras = {"input_t0_s": np.nan, "input_t1_s": np.nan, "input_num_events": i1 - i0}
-                status = "ok"
-                if i1 - i0 < 2:
-                    status = "too_few_events"
-                else:
-                    ev = data.events(i0, i1)
+                if ev is not None:
                     tn0, tn1 = float(ev.t[0]), float(ev.t[-1])
                     extras["input_t0_s"], extras["input_t1_s"] = tn0, tn1
-                    if not tn1 > tn0 or not t1 > t0:
-                        status = "zero_duration"
-                    else:
+                    if status == "ok":
                         xs = ev.x.astype(np.float32) - np.float32(x0)
                         ys = ev.y.astype(np.float32) - np.float32(y0)
                         keep = (xs >= 0) & (xs <= cw - 1) & (ys >= 0) & (ys <= ch - 1)

@@ -13,7 +13,8 @@ Definition (per sample, all refs ``tau_ref`` of ``tau_refs``):
   per-polarity images ``S1`` (summed weights) and ``St`` (summed weighted timestamps ``tau_i``);
 * ``T = St / (S1 + eps)`` (eq. 5) on cells with weight (0 elsewhere);
 * ``L = sum_refs sum_q (T_+(q)^2 + T_-(q)^2) / Z_ref`` (eqs. 6-8), ``Z_ref`` = the number of
-  (pixel, polarity) cells with weight if ``normalize`` (a constant for the gradient), else 1.
+  (pixel, polarity) cells with weight if ``normalize`` is True / ``"touched"`` (a constant for the
+  gradient), the soft cell count ``sum_q S1 / (S1 + eps)`` for ``"soft"`` (differentiated), else 1.
 
 The gradient torch computes is the kernel's: ``d fx / d x' = 1`` (``floor`` has zero derivative), which
 is the one-sided derivative at pixel boundaries that the kernel takes.
@@ -28,6 +29,8 @@ from collections.abc import Sequence
 
 import torch
 from torch import Tensor
+
+from cmax.loss_kernels import normalize_mode
 
 from .ops import (
     _REDUCTIONS,
@@ -54,7 +57,7 @@ def _validate_values(pol: Tensor, offsets: Tensor, n: int) -> None:
 
 def _per_sample_losses(x: Tensor, y: Tensor, tau: Tensor, pol: Tensor, u: Tensor, v: Tensor, offsets: Tensor,
                        height: int, width: int, tau_refs: Sequence[float], eps: float,
-                       normalize: bool) -> Tensor:
+                       normalize: str) -> Tensor:
     dtype, device = u.dtype, u.device
     n = x.shape[0]
     num = offsets.shape[0] - 1
@@ -96,15 +99,18 @@ def _per_sample_losses(x: Tensor, y: Tensor, tau: Tensor, pol: Tensor, u: Tensor
     den = torch.where(touched, s1 + eps, torch.ones_like(s1))  # no 0/0 (nor its NaN gradient) off the events
     t_img = st / den  # eq. 5; 0 where nothing landed
     sq = (t_img * t_img).view(nref * num, 2 * hw).sum(1)  # (R * B,)
-    if normalize:
+    if normalize == "touched":
         z = touched.view(nref * num, 2 * hw).sum(1).clamp(min=1).to(dtype)
         sq = sq / z
+    elif normalize == "soft":  # the soft cell count sum_q S1 / (S1 + eps), differentiated
+        z = (s1 / den).view(nref * num, 2 * hw).sum(1)
+        sq = sq / torch.where(z > 0, z, torch.ones_like(z))
     return sq.view(nref, num).sum(0)
 
 
 def timestamp_loss_torch(x: Tensor, y: Tensor, tau: Tensor, pol: Tensor, u: Tensor, v: Tensor, height: int,
                          width: int, offsets: Tensor | Sequence[int] | None = None,
-                         tau_refs: Sequence[float] = (0.0, 1.0), eps: float = 1e-9, normalize: bool = True,
+                         tau_refs: Sequence[float] = (0.0, 1.0), eps: float = 1e-9, normalize: bool | str = True,
                          reduction: str = "mean", validate: bool = True) -> Tensor:
     """The timestamp loss of a batch of windows in plain torch (any device; autograd gives the gradient).
 
@@ -115,7 +121,9 @@ def timestamp_loss_torch(x: Tensor, y: Tensor, tau: Tensor, pol: Tensor, u: Tens
         height, width: image size in pixels.
         offsets: (B + 1,) sample boundaries (``learned.ops.offsets_from_sizes``); None: one sample.
         tau_refs: reference times (eq. 8: 0 and 1). eps: denominator offset of T.
-        normalize: divide each ref's sum by its number of cells with weight.
+        normalize: ``True`` / ``"touched"``: divide each ref's sum by its number of cells with weight;
+            ``False`` / ``"none"``: the plain sum; ``"soft"``: divide by the soft cell count
+            ``sum_q S1 / (S1 + eps)`` (see :mod:`cmax.loss_kernels`).
         reduction: ``"mean"`` / ``"sum"`` over samples, or ``"none"`` for the (B,) losses.
         validate: check pol and offsets values (a GPU sync; skipped automatically under torch.compile).
 
@@ -130,7 +138,7 @@ def timestamp_loss_torch(x: Tensor, y: Tensor, tau: Tensor, pol: Tensor, u: Tens
     if validate and not torch.compiler.is_compiling():
         _validate_values(pol, offs, x.shape[0])
     losses = _per_sample_losses(x, y, tau, pol, u, v, offs, int(height), int(width), tau_refs, float(eps),
-                                bool(normalize))
+                                normalize_mode(normalize))
     return reduce_losses(losses, reduction)
 
 
@@ -145,7 +153,7 @@ def pick_backend(backend: str, device: torch.device | str) -> str:
 
 def timestamp_loss(x: Tensor, y: Tensor, tau: Tensor, pol: Tensor, u: Tensor, v: Tensor, height: int,
                    width: int, offsets: Tensor | Sequence[int] | None = None,
-                   tau_refs: Sequence[float] = (0.0, 1.0), eps: float = 1e-9, normalize: bool = True,
+                   tau_refs: Sequence[float] = (0.0, 1.0), eps: float = 1e-9, normalize: bool | str = True,
                    reduction: str = "mean", backend: str = "auto") -> Tensor:
     """The timestamp loss of a batch (arguments as :func:`timestamp_loss_torch`) on the chosen backend:
     ``"numba"`` (:func:`learned.ops.batched_timestamp_loss_op`, CPU kernel), ``"torch"``
@@ -166,14 +174,14 @@ class TimestampLossModule(torch.nn.Module):
     """
 
     def __init__(self, height: int, width: int, tau_refs: Sequence[float] = (0.0, 1.0), eps: float = 1e-9,
-                 normalize: bool = True, reduction: str = "mean", backend: str = "auto") -> None:
+                 normalize: bool | str = True, reduction: str = "mean", backend: str = "auto") -> None:
         super().__init__()
         if reduction not in _REDUCTIONS:
             raise ValueError(f"reduction must be one of {_REDUCTIONS}, got {reduction!r}")
         pick_backend(backend, "cpu")  # validates the name
         self.height, self.width = int(height), int(width)
         self.tau_refs = tuple(float(t) for t in tau_refs)
-        self.eps, self.normalize = float(eps), bool(normalize)
+        self.eps, self.normalize = float(eps), normalize_mode(normalize)
         self.reduction, self.backend = reduction, backend
 
     def forward(self, x, y, tau, pol, u, v, offsets=None):

@@ -27,9 +27,32 @@ Exact resume: the data order of epoch ``e`` is ``numpy.random.default_rng([seed,
 position) fixes the rest of the run; ``train(..., resume=True)`` continues with the same loss curve
 and weights as an uninterrupted run (the tests hold this, on CPU, single process).
 
+What the paper's loss does on these CPUs (measured on simulated indoor_flying windows of 30,000 events,
+128 x 128 crops; scripts kept out of the repository, numbers in the closing notes of the learned-flow
+issue). With the paper's settings (``loss_eps`` 1e-9, per-evaluation touched-cell count, no canvas
+margin) a quarter-width network diverged within 300 steps (AEE 121 px: events pushed out of the image).
+With a canvas margin it still never beat zero flow: the count is piecewise constant, so the gradient
+sees the plain sum, whose minimum on integer-coordinate events is zero flow. Options added for that:
+``loss_normalize = "soft"`` (a differentiable cell count, :mod:`cmax.loss_kernels`: moving off zero
+flow now lowers the loss, and along the line from zero to the true flow the true flow is lowest),
+``canvas_margin_px`` (no push-out) and ``random_flip`` (mirrored samples, so the data's mean motion is
+not a solution). A free per-patch flow field optimised on that loss from the true flow stays near it
+(AEE 0.47 px on 3.8 px flows), but from zero flow it stops in a local minimum near zero, and a network
+trained on it alone for 300-600 steps predicted nearly the same flow for every input (worse than zero
+flow on held-out windows). The remedy that worked is the teacher term (``teacher_files``,
+``teacher_weight``, ``teacher_steps``; :func:`learned.losses.teacher_loss`): the CMax solver's own
+flows of the training windows (``cmax solve DATA --window-events N``; the classical solver escapes the
+local minima with its global search; no ground truth anywhere) pull the network into the right basin
+while the timestamp loss trains alongside. The checkpoint kept for the demo
+(``learned/checkpoints/``) was trained so.
+
 A non-finite loss or gradient stops the run with :class:`TrainingError` naming the step, before the
 optimiser step; the last good checkpoint is kept as it was. Not done here: multi-GPU / multi-node
 (DistributedDataParallel).
+
+The loop (:func:`run_training`) and the resume check (:func:`check_resume`) are shared with the
+egomotion + depth trainer (:mod:`learned.train_egodepth`), whose checkpoints have their own format
+string; :func:`load_checkpoint` tells the two kinds apart by name (:data:`KNOWN_FORMATS`).
 """
 
 from __future__ import annotations
@@ -61,7 +84,7 @@ except ImportError:  # Python 3.10: the tomli backport, if installed
         tomllib = None
 
 from .dataset import EventWindowDataset, collate_event_windows
-from .losses import flow_loss
+from .losses import flow_loss, teacher_loss
 from .network import WIDTHS, FlowNet
 
 __all__ = [
@@ -69,8 +92,13 @@ __all__ = [
     "CheckpointError",
     "TrainConfig",
     "TrainingError",
+    "KNOWN_FORMATS",
     "build_model",
+    "check_resume",
+    "export_checkpoint",
     "load_checkpoint",
+    "model_from_checkpoint",
+    "run_training",
     "train",
 ]
 
@@ -80,7 +108,7 @@ METRICS_NAME = "metrics.csv"
 
 # Config fields that may change between a run and its resumption (they do not change the loss curve).
 _RESUMABLE_CHANGES = ("steps", "checkpoint_every", "num_workers", "device", "val_data", "val_gt", "val_dt",
-                      "val_num_events")
+                      "val_num_events", "val_region")
 VALIDATION_NAME = "validation.csv"
 
 
@@ -115,11 +143,15 @@ class TrainConfig:
     camera: str = "left"
     random_crop: bool = True
     random_start: bool = True
+    random_flip: bool = False
     width: str = "quarter"
     num_residual: int = 2
     max_flow_px_per_bin: float | None = None
     lambda_smooth: float = 1.0
     smooth_eps: float = 1e-3
+    loss_eps: float = 1e-9
+    loss_normalize: str = "touched"
+    canvas_margin_px: int = 0
     backend: str = "auto"
     lr: float = 1e-5
     weight_decay: float = 0.0
@@ -136,10 +168,16 @@ class TrainConfig:
     val_gt: str | None = None
     val_dt: int = 1
     val_num_events: int | None = None
+    val_region: str = "full"
+    teacher_files: tuple[str, ...] | None = None
+    teacher_weight: float = 0.0
+    teacher_steps: int = 0
     extra: dict = field(default_factory=dict, repr=False)  # reserved: unused, keeps TOML round trips
 
     def __post_init__(self) -> None:
         self.crop = tuple(int(c) for c in self.crop)  # TOML gives lists
+        if self.teacher_files is not None:
+            self.teacher_files = tuple(str(t) for t in self.teacher_files)
         self.betas = tuple(float(b) for b in self.betas)
         self.validate()
 
@@ -162,6 +200,11 @@ class TrainConfig:
             bad("width", f"must be one of {sorted(WIDTHS)}")
         if self.camera not in ("left", "right"):
             bad("camera", "must be 'left' or 'right'")
+        if self.loss_normalize not in ("touched", "soft", "none", "zero_flow"):
+            bad("loss_normalize", "must be 'touched', 'soft', 'none' or 'zero_flow'")
+        if isinstance(self.canvas_margin_px, bool) or not isinstance(self.canvas_margin_px, int) \
+                or self.canvas_margin_px < 0:
+            bad("canvas_margin_px", "must be a non-negative integer")
         if self.backend not in ("auto", "numba", "torch"):
             bad("backend", "must be 'auto', 'numba' or 'torch'")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
@@ -170,12 +213,14 @@ class TrainConfig:
             bad("num_workers", "must be a non-negative integer")
         if isinstance(self.num_residual, bool) or not isinstance(self.num_residual, int) or self.num_residual < 0:
             bad("num_residual", "must be a non-negative integer")
-        for name in ("lr", "lambda_smooth", "smooth_eps", "lr_decay", "weight_decay"):
+        for name in ("lr", "lambda_smooth", "smooth_eps", "lr_decay", "weight_decay", "loss_eps"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 bad(name, "must be a finite number")
         if not self.lr > 0:
             bad("lr", "must be > 0")
+        if not self.loss_eps > 0:
+            bad("loss_eps", "must be > 0")
         if not self.smooth_eps > 0:
             bad("smooth_eps", "must be > 0")
         if self.lambda_smooth < 0 or self.weight_decay < 0:
@@ -190,6 +235,15 @@ class TrainConfig:
             bad("val_data" if self.val_gt is not None else "val_gt", "val_data and val_gt go together")
         if isinstance(self.val_dt, bool) or not isinstance(self.val_dt, int) or self.val_dt < 1:
             bad("val_dt", "must be a positive integer (frames)")
+        if isinstance(self.teacher_weight, bool) or not isinstance(self.teacher_weight, (int, float)) \
+                or not math.isfinite(self.teacher_weight) or self.teacher_weight < 0:
+            bad("teacher_weight", "must be a finite number >= 0")
+        if isinstance(self.teacher_steps, bool) or not isinstance(self.teacher_steps, int) or self.teacher_steps < 0:
+            bad("teacher_steps", "must be a non-negative integer")
+        if self.teacher_weight > 0 and self.teacher_steps < 1:
+            bad("teacher_weight", "> 0 needs teacher_steps >= 1 (the steps over which its weight falls to 0)")
+        if self.val_region not in ("crop", "full"):
+            bad("val_region", "must be 'crop' or 'full' (see learned.predict.predict)")
         if self.val_num_events is not None and (not isinstance(self.val_num_events, int) or self.val_num_events < 2):
             bad("val_num_events", "must be an integer >= 2 or omitted")
 
@@ -199,6 +253,8 @@ class TrainConfig:
         out.pop("extra")
         out["crop"] = list(self.crop)
         out["betas"] = list(self.betas)
+        if self.teacher_files is not None:
+            out["teacher_files"] = list(self.teacher_files)
         return out
 
     @classmethod
@@ -246,9 +302,15 @@ def build_model(arch: dict, seed: int = 0) -> FlowNet:
                    seed=int(seed))
 
 
-def load_checkpoint(path: str | os.PathLike) -> dict:
-    """Read a checkpoint written by :func:`train` (on CPU). Raises :class:`CheckpointError` for a file that
-    is missing, unreadable or not such a checkpoint."""
+#: Checkpoint formats of the toolkit's networks: format string -> (description, ``--model`` name).
+KNOWN_FORMATS = {CHECKPOINT_FORMAT: ("flow-network", "flow"),
+                 "cmax-egodepth-checkpoint-v1": ("egomotion + depth network", "egodepth")}
+
+
+def load_checkpoint(path: str | os.PathLike, expected_format: str = CHECKPOINT_FORMAT) -> dict:
+    """Read a checkpoint written by :func:`train` (or, with its ``expected_format``, by
+    :func:`learned.train_egodepth.train_egodepth`) on CPU. Raises :class:`CheckpointError` for a file
+    that is missing, unreadable or not such a checkpoint (a checkpoint of the other network says so)."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: no such checkpoint")
@@ -256,20 +318,26 @@ def load_checkpoint(path: str | os.PathLike) -> dict:
         ckpt = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as exc:  # noqa: BLE001 - any unpickling failure means: not a usable checkpoint
         raise CheckpointError(f"{path}: cannot read as a torch checkpoint ({type(exc).__name__}: {exc})") from exc
-    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
-        raise CheckpointError(f"{path}: not a cmax flow-network checkpoint (format "
-                              f"{ckpt.get('format') if isinstance(ckpt, dict) else type(ckpt).__name__!r}, "
-                              f"expected {CHECKPOINT_FORMAT!r})")
+    if not isinstance(ckpt, dict) or ckpt.get("format") != expected_format:
+        found = ckpt.get("format") if isinstance(ckpt, dict) else type(ckpt).__name__
+        what = KNOWN_FORMATS.get(expected_format, (expected_format, None))[0]
+        hint = ""
+        if found in KNOWN_FORMATS and found != expected_format:
+            other, model = KNOWN_FORMATS[found]
+            hint = f"; it is a checkpoint of the {other} (use --model {model})"
+        raise CheckpointError(f"{path}: not a cmax {what} checkpoint (format {found!r}, expected "
+                              f"{expected_format!r}){hint}")
     for key in ("model", "arch", "config", "step"):
         if key not in ckpt:
             raise CheckpointError(f"{path}: checkpoint has no {key!r}")
     return ckpt
 
 
-def model_from_checkpoint(ckpt: dict, path: str | os.PathLike = "checkpoint") -> FlowNet:
-    """The network of a loaded checkpoint, weights loaded (a mismatch raises :class:`CheckpointError`)."""
+def model_from_checkpoint(ckpt: dict, path: str | os.PathLike = "checkpoint", builder=None) -> FlowNet:
+    """The network of a loaded checkpoint, weights loaded (a mismatch raises :class:`CheckpointError`);
+    ``builder(arch)`` makes the network (default :func:`build_model`, the flow network)."""
     try:
-        model = build_model(ckpt["arch"])
+        model = (builder or build_model)(ckpt["arch"])
         model.load_state_dict(ckpt["model"])
     except (KeyError, RuntimeError, ValueError, TypeError) as exc:
         raise CheckpointError(f"{path}: weights do not fit the architecture {ckpt.get('arch')}: {exc}") from exc
@@ -353,33 +421,84 @@ def train(config: TrainConfig, data_files: str | os.PathLike | Sequence[str | os
         raise TypeError(f"config must be a TrainConfig, got {type(config).__name__}")
     config.validate()
     run_dir = Path(run_dir)
-    ckpt_path = run_dir / CHECKPOINT_NAME
-    metrics_path = run_dir / METRICS_NAME
-    if ckpt_path.exists() and not resume:
-        raise FileExistsError(f"{run_dir} already holds a checkpoint ({ckpt_path}); pass resume=True (--resume) "
-                              "to continue it, or choose another run folder")
     arch = config.architecture()
-    ckpt = None
-    if resume:  # refuse a missing / foreign checkpoint before touching the data
-        if not ckpt_path.exists():
-            raise CheckpointError(f"cannot resume: {ckpt_path} does not exist (train without resume first)")
-        ckpt = load_checkpoint(ckpt_path)
-        if ckpt["arch"] != arch:
-            raise CheckpointError(f"{ckpt_path}: the checkpoint is of another architecture {ckpt['arch']}, the "
-                                  f"config gives {arch}; use the run's own config or another run folder")
-        diffs = _differences(ckpt["config"], config.to_dict())
-        if diffs:
-            raise CheckpointError(f"{ckpt_path}: the checkpoint was trained with another config ("
-                                  + "; ".join(diffs) + "); resume with the run's own config")
+    if config.teacher_weight > 0 and not config.teacher_files:
+        raise ValueError("TrainConfig.teacher_weight > 0 needs teacher_files: one result file of `cmax solve DATA "
+                         "--window-events num_events` per data file (cmax train --teacher)")
+    if arch.get("model", "flow") != "flow":
+        raise TypeError(f"train() trains the flow network; a {type(config).__name__} goes to "
+                        "learned.train_egodepth.train_egodepth")
+    ckpt = check_resume(run_dir, resume, arch, config, CHECKPOINT_FORMAT)  # before touching the data
     device = torch.device(config.device)
     dataset = EventWindowDataset(data_files, num_events=config.num_events, crop=config.crop,
                                  num_bins=config.num_bins, seed=config.seed, camera=config.camera,
-                                 random_crop=config.random_crop, random_start=config.random_start)
+                                 random_crop=config.random_crop, random_start=config.random_start,
+                                 random_flip=config.random_flip,
+                                 teacher_files=config.teacher_files if config.teacher_weight > 0 else None)
+    model = build_model(arch, seed=config.seed).to(device)
+    counter = {"step": 0 if ckpt is None else int(ckpt["step"])}  # the optimiser step a batch is for
+
+    def step_terms(batch: dict) -> dict:
+        flows = model(batch["volume"].to(device))
+        terms = _loss_fn(flows, {k: v.to(device) for k, v in batch.items() if isinstance(v, torch.Tensor)}, config,
+                         counter["step"])
+        counter["step"] += 1
+        return terms
+
+    validate = None
+    if config.val_data is not None:
+        def validate(step: int) -> dict:
+            return _validate(config, run_dir, run_dir / CHECKPOINT_NAME, step)
+
+    return run_training(config, run_dir, ckpt, model, dataset, collate_event_windows, step_terms,
+                        CHECKPOINT_FORMAT, arch, validate=validate, progress=progress)
+
+
+def check_resume(run_dir: Path, resume: bool, arch: dict, config, checkpoint_format: str) -> dict | None:
+    """The checkpoint to resume from (None for a fresh run), checked against ``arch`` and ``config``
+    (a dataclass with ``to_dict``); shared by the trainers.
+
+    Raises:
+        FileExistsError: a fresh run in a folder that holds a checkpoint.
+        CheckpointError: resume without a checkpoint, or of another format / architecture / config.
+    """
+    ckpt_path = Path(run_dir) / CHECKPOINT_NAME
+    if ckpt_path.exists() and not resume:
+        raise FileExistsError(f"{run_dir} already holds a checkpoint ({ckpt_path}); pass resume=True (--resume) "
+                              "to continue it, or choose another run folder")
+    if not resume:
+        return None
+    if not ckpt_path.exists():
+        raise CheckpointError(f"cannot resume: {ckpt_path} does not exist (train without resume first)")
+    ckpt = load_checkpoint(ckpt_path, checkpoint_format)
+    if ckpt["arch"] != arch:
+        raise CheckpointError(f"{ckpt_path}: the checkpoint is of another architecture {ckpt['arch']}, the "
+                              f"config gives {arch}; use the run's own config or another run folder")
+    diffs = _differences(ckpt["config"], config.to_dict())
+    if diffs:
+        raise CheckpointError(f"{ckpt_path}: the checkpoint was trained with another config ("
+                              + "; ".join(diffs) + "); resume with the run's own config")
+    return ckpt
+
+
+def run_training(config, run_dir: Path, ckpt: dict | None, model: torch.nn.Module, dataset, collate_fn,
+                 step_terms, checkpoint_format: str, arch: dict, *, validate=None, progress: bool = True,
+                 extra_state: dict | None = None) -> dict:
+    """The training loop shared by the trainers: Adam with the step decay of ``config``, the seeded epoch
+    order, atomic checkpoints (``checkpoint_format``) every ``config.checkpoint_every`` steps and at the
+    end, ``metrics.csv`` (every term of ``step_terms(batch) -> {"loss": ..., term: ...}``), exact resume
+    from ``ckpt`` (:func:`check_resume`), the non-finite stop, and optionally ``validate(step) -> row``
+    after every checkpoint (``validation.csv``). ``dataset`` needs ``set_epoch`` and ``len``;
+    ``extra_state`` entries are stored in every checkpoint too. Returns the summary described in
+    :func:`train`."""
+    run_dir = Path(run_dir)
+    ckpt_path = run_dir / CHECKPOINT_NAME
+    metrics_path = run_dir / METRICS_NAME
+    resume = ckpt is not None
     batches_per_epoch = len(dataset) // config.batch_size
     if batches_per_epoch < 1:
         raise ValueError(f"the data hold {len(dataset)} samples of {config.num_events} events, fewer than one "
                          f"batch of batch_size={config.batch_size}; use more data, fewer events or a smaller batch")
-    model = build_model(arch, seed=config.seed).to(device)
     optimiser = torch.optim.Adam(model.parameters(), lr=config.lr, betas=config.betas,
                                  weight_decay=config.weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(
@@ -417,11 +536,11 @@ def train(config: TrainConfig, data_files: str | os.PathLike | Sequence[str | os
 
     def checkpoint() -> None:
         _save_checkpoint(ckpt_path, state())
-        if config.val_data is None:
+        if validate is None:
             return
         if step in val_steps:  # already validated (the final checkpoint right after a periodic one)
             return
-        row = _validate(config, run_dir, ckpt_path, step)
+        row = validate(step)
         validations.append(row)
         val_steps.add(step)
         new = not val_path.exists()
@@ -430,14 +549,14 @@ def train(config: TrainConfig, data_files: str | os.PathLike | Sequence[str | os
             if new:
                 w.writerow(list(row))
             w.writerow([repr(v) if isinstance(v, float) else v for v in row.values()])
-        if progress:
+        if progress and "aee" in row:
             bar.write(f"step {step}: validation AEE {row['aee']:.4g} px over {row['n_windows']} windows")
 
     def state() -> dict:
-        return {"format": CHECKPOINT_FORMAT, "model": model.state_dict(), "optimizer": optimiser.state_dict(),
+        return {"format": checkpoint_format, "model": model.state_dict(), "optimizer": optimiser.state_dict(),
                 "scheduler": scheduler.state_dict(), "step": step, "epoch": epoch, "position": position,
                 "rng": _rng_states(), "config": config.to_dict(), "arch": arch,
-                "torch_version": torch.__version__}
+                "torch_version": torch.__version__, **(extra_state or {})}
 
     losses: list[float] = []
     start_step = step
@@ -458,16 +577,13 @@ def train(config: TrainConfig, data_files: str | os.PathLike | Sequence[str | os
             first = position
             sampler = _EpochSampler(len(dataset), config.seed, epoch, first * config.batch_size)
             loader = DataLoader(dataset, batch_size=config.batch_size, sampler=sampler, drop_last=True,
-                                collate_fn=collate_event_windows, num_workers=config.num_workers,
+                                collate_fn=collate_fn, num_workers=config.num_workers,
                                 generator=torch.Generator().manual_seed(config.seed * 1_000_003 + epoch))
             for batch in loader:
                 if step >= config.steps:
                     break
                 t0 = time.perf_counter()
-                volume = batch["volume"].to(device)
-                flows = model(volume)
-                terms = _loss_fn(flows, {k: v.to(device) for k, v in batch.items() if isinstance(v, torch.Tensor)},
-                                 config)
+                terms = step_terms(batch)
                 loss = terms["loss"]
                 if not bool(torch.isfinite(loss)):
                     b0 = (position - first) * config.batch_size
@@ -520,7 +636,8 @@ def _validate(config: TrainConfig, run_dir: Path, ckpt_path: Path, step: int) ->
     try:
         folder = run_dir / "val"
         pred = predict(ckpt_path, config.val_data, config.val_dt, folder / "pred.h5",
-                       num_events=config.val_num_events, device=config.device, progress=False)
+                       num_events=config.val_num_events, region=config.val_region, device=config.device,
+                       progress=False)
         m = evaluate_flow(config.val_data, config.val_gt, pred, config.val_dt, "standard", folder / "eval",
                           progress=False, section="all", figures=0)
     finally:
@@ -539,7 +656,44 @@ def _last_good(ckpt_path: Path) -> str:
         return str(ckpt_path)
 
 
-def _loss_fn(flows, batch, config: TrainConfig) -> dict:
+def teacher_weight_at(config: TrainConfig, step: int) -> float:
+    """The teacher term's weight at optimiser step ``step`` (0-based): ``teacher_weight`` falling linearly
+    to 0 at ``teacher_steps``, 0 after."""
+    if config.teacher_weight <= 0 or config.teacher_steps < 1:
+        return 0.0
+    return float(config.teacher_weight) * max(0.0, 1.0 - step / config.teacher_steps)
+
+
+def _loss_fn(flows, batch, config: TrainConfig, step: int = 0) -> dict:
     """The training loss of a batch (a module-level hook, so tests can inject a bad batch)."""
-    return flow_loss(flows, batch, config.num_bins, lambda_smooth=config.lambda_smooth,
-                     smooth_eps=config.smooth_eps, backend=config.backend)
+    terms = flow_loss(flows, batch, config.num_bins, lambda_smooth=config.lambda_smooth,
+                      smooth_eps=config.smooth_eps, eps=config.loss_eps, normalize=config.loss_normalize,
+                      canvas_margin_px=config.canvas_margin_px, backend=config.backend)
+    if config.teacher_weight > 0:  # logged every step, weighted while its weight lasts
+        w = teacher_weight_at(config, step)
+        lt = teacher_loss(flows, batch, config.num_bins)
+        terms["teacher"] = lt.detach()
+        terms["teacher_weight"] = torch.tensor(w)
+        if w > 0:
+            terms["loss"] = terms["loss"] + w * lt
+    return terms
+
+
+def export_checkpoint(checkpoint: str | os.PathLike, out: str | os.PathLike) -> Path:
+    """A weights-only copy of a training checkpoint (model, architecture, config, step; no optimiser,
+    scheduler or RNG state: about a third of the size), loadable by :func:`learned.predict.predict` but
+    not resumable. File paths in the config are reduced to their names (the copy is meant to travel).
+    Written atomically; returns ``out``."""
+    ckpt = load_checkpoint(checkpoint)
+    config = dict(ckpt["config"])
+    for key in ("val_data", "val_gt"):
+        if config.get(key):
+            config[key] = Path(config[key]).name
+    if config.get("teacher_files"):
+        config["teacher_files"] = [Path(t).name for t in config["teacher_files"]]
+    slim = {k: ckpt[k] for k in ("format", "model", "arch", "step") if k in ckpt}
+    slim.update(config=config, epoch=ckpt.get("epoch"), exported_from=Path(checkpoint).name, resumable=False)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    _save_checkpoint(out, slim)
+    return out

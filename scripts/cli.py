@@ -196,13 +196,21 @@ def _open_input(args):
     path = Path(args.events)
     suffix = path.suffix.lower()
     if suffix in _MVSEC_SUFFIXES:
-        if args.window_ms is not None or args.window_events is not None:
-            raise CliError("an MVSEC file is split at its grayscale frames (--dt); --window-ms and "
-                           "--window-events apply to .npz input")
+        if args.window_ms is not None:
+            raise CliError("an MVSEC file is split at its grayscale frames (--dt) or into windows of "
+                           "--window-events events; --window-ms applies to .npz input")
         camera = args.camera or "left"
+        data = MvsecData(path, camera, None if args.sensor_size is None else tuple(args.sensor_size)).open()
+        if args.window_events is not None:
+            for flag, value in (("--dt", args.dt), ("--frame-step", args.frame_step)):
+                if value is not None:
+                    raise CliError(f"{flag} applies to frame windows, not to --window-events")
+            windows = data.count_windows(args.window_events)
+            attrs = {"input_format": "mvsec", "camera": camera, "windowing": "events",
+                     "window_events": int(args.window_events)}
+            return data, windows, attrs, None
         dt = args.dt or 1
         step = args.frame_step or 1
-        data = MvsecData(path, camera, None if args.sensor_size is None else tuple(args.sensor_size)).open()
         for key in ("image_raw_ts", "image_raw_event_inds"):
             if not data.has(key):
                 raise MvsecFormatError(f"{path}: davis/{camera}/{key}: missing key "
@@ -383,6 +391,8 @@ def _add_simulate(p: argparse.ArgumentParser) -> None:
     p.add_argument("--name", default=None, metavar="N", help="sequence name (default sim_<scene>_s<seed>)")
     p.add_argument("--duration", type=float, default=4.0, metavar="S", help="seconds (default 4)")
     p.add_argument("--seed", type=int, default=0, metavar="K", help="random seed (default 0)")
+    p.add_argument("--camera-scale", type=float, default=1.0, metavar="F",
+                   help="scale of the cameras' resolution and intrinsics (default 1: the DAVIS 346's 346 x 260)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--list", action="store_true", help="list the scenes and exit")
 
@@ -406,8 +416,11 @@ def _run_simulate(args) -> int:
         raise CliError(f"--seed must be >= 0, got {args.seed}")
     if args.name is not None and (not args.name or "/" in args.name or args.name.startswith(".")):
         raise CliError(f"--name must be a plain file name prefix, got {args.name!r}")
+    if not (math.isfinite(args.camera_scale) and 0 < args.camera_scale <= 4):
+        raise CliError(f"--camera-scale must be in (0, 4], got {args.camera_scale}")
+    extra = {} if args.camera_scale == 1.0 else {"camera_scale": float(args.camera_scale)}
     paths = simulate(args.scene, args.out, name=args.name, duration_s=float(args.duration), seed=int(args.seed),
-                     progress=not args.no_progress)
+                     progress=not args.no_progress, **extra)
     counts = paths.get("num_events", {})
     print(f"cmax simulate: {args.scene}, {args.duration:g} s, seed {args.seed}: "
           + ", ".join(f"{side} {n} events" for side, n in counts.items()))
@@ -427,6 +440,21 @@ def _add_train(p: argparse.ArgumentParser) -> None:
                         "with --resume the run's own config.json")
     p.add_argument("--resume", action="store_true", help="continue the run in RUN_DIR exactly")
     p.add_argument("--steps", type=int, default=None, metavar="N", help="total optimiser steps (overrides the config)")
+    p.add_argument("--model", choices=("flow", "egodepth"), default="flow",
+                   help="flow: the flow network (default); egodepth: the egomotion + depth network on both cameras "
+                        "(EgoDepthConfig fields in --config; needs the stereo calibration)")
+    p.add_argument("--calib", default=None, metavar="DIR_or_YAML",
+                   help="--model egodepth: rectified stereo calibration (camchain .yaml or its folder, e.g. the "
+                        "simulator's NAME_calib/); overrides the config's calib")
+    p.add_argument("--teacher", nargs="+", default=None, metavar="RESULT.h5",
+                   help="--model flow: one result file of `cmax solve DATA --window-events N` per --data file (the "
+                        "CMax solver's flows, no ground truth) for the config's teacher term (teacher_weight, "
+                        "teacher_steps); overrides the config's teacher_files")
+    p.add_argument("--val", nargs=2, default=None, metavar=("DATA", "GT"),
+                   help="validation sequence (*_data.hdf5 and its *_gt.hdf5): AEE after every checkpoint, in "
+                        "validation.csv; overrides the config's val_data / val_gt")
+    p.add_argument("--export", default=None, metavar="FILE",
+                   help="also write a weights-only copy of the final checkpoint to FILE (for predict / the demo)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -438,22 +466,44 @@ def _run_train(args) -> int:
 
     if args.steps is not None and args.steps < 1:
         raise CliError(f"--steps must be >= 1, got {args.steps}")
+    if args.model == "flow" and args.calib is not None:
+        raise CliError("--calib applies to --model egodepth")
     try:
+        if args.model == "egodepth":
+            from learned.train_egodepth import EgoDepthConfig, train_egodepth
+
+            config_cls, run = EgoDepthConfig, train_egodepth
+        else:
+            config_cls, run = TrainConfig, train
         saved = Path(args.out) / "config.json"
         if args.config is not None:
-            config = TrainConfig.from_toml(args.config)
+            config = config_cls.from_toml(args.config)
         elif args.resume and saved.is_file():
-            config = TrainConfig.from_dict(json.loads(saved.read_text(encoding="utf-8")))
+            config = config_cls.from_dict(json.loads(saved.read_text(encoding="utf-8")))
         else:
-            config = TrainConfig()
+            config = config_cls()
         if args.steps is not None:
             config = dataclasses.replace(config, steps=int(args.steps))
-        s = train(config, args.data, args.out, resume=args.resume, progress=not args.no_progress)
+        if args.calib is not None:
+            config = dataclasses.replace(config, calib=str(args.calib))
+        if args.val is not None:
+            config = dataclasses.replace(config, val_data=str(args.val[0]), val_gt=str(args.val[1]))
+        if args.teacher is not None:
+            if args.model != "flow":
+                raise CliError("--teacher applies to --model flow")
+            if len(args.teacher) != len(args.data):
+                raise CliError(f"--teacher needs one file per --data file ({len(args.data)}), got {len(args.teacher)}")
+            config = dataclasses.replace(config, teacher_files=tuple(str(t) for t in args.teacher))
+        s = run(config, args.data, args.out, resume=args.resume, progress=not args.no_progress)
     except (CheckpointError, TrainingError, ValueError, RuntimeError) as exc:
         raise CliError(str(exc)) from exc
     loss = "n/a" if s["final_loss"] is None else f"{s['final_loss']:.5g}"
     print(f"cmax train: steps {s['start_step']} -> {s['steps']} in {s['seconds']:.1f} s, last loss {loss}")
     print(f"  checkpoint -> {s['checkpoint']}\n  metrics -> {s['metrics']}")
+    if args.export is not None:
+        from learned.train import export_checkpoint
+
+        print(f"  weights only -> {export_checkpoint(s['checkpoint'], args.export)}")
     return 0
 
 
@@ -468,6 +518,12 @@ def _add_predict(p: argparse.ArgumentParser) -> None:
     p.add_argument("--full-sensor", action="store_true",
                    help="run on the whole sensor (padded to a multiple of 16) instead of the central crop")
     p.add_argument("--camera", choices=("left", "right"), default="left", help="camera (default left)")
+    p.add_argument("--model", choices=("flow", "egodepth"), default="flow",
+                   help="flow: a flow-network checkpoint (default); egodepth: an egomotion + depth checkpoint "
+                        "(writes angular_velocity_rad_per_s, linear_velocity [m/s], depth_m and the rigid flow; "
+                        "left camera; --full-sensor: the pose from the whole sensor instead of the central crop)")
+    p.add_argument("--calib", default=None, metavar="DIR_or_YAML",
+                   help="--model egodepth: stereo calibration for depth (default: the checkpoint's training cameras)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -477,10 +533,21 @@ def _run_predict(args) -> int:
 
     if args.num_events is not None and args.num_events < 2:
         raise CliError(f"--num-events must be >= 2, got {args.num_events}")
+    if args.model == "flow" and args.calib is not None:
+        raise CliError("--calib applies to --model egodepth")
+    if args.model == "egodepth" and args.camera != "left":
+        raise CliError("--model egodepth predicts for the left camera (the stereo reference)")
     try:
-        path = predict(args.checkpoint, args.data, args.dt, args.out, num_events=args.num_events,
-                       region="full" if args.full_sensor else "crop", camera=args.camera,
-                       progress=not args.no_progress)
+        if args.model == "egodepth":
+            from learned.predict_egodepth import predict_egodepth
+
+            path = predict_egodepth(args.checkpoint, args.data, args.dt, args.out, num_events=args.num_events,
+                                    region="full" if args.full_sensor else "crop", calib=args.calib,
+                                    progress=not args.no_progress)
+        else:
+            path = predict(args.checkpoint, args.data, args.dt, args.out, num_events=args.num_events,
+                           region="full" if args.full_sensor else "crop", camera=args.camera,
+                           progress=not args.no_progress)
     except (CheckpointError, ValueError) as exc:
         raise CliError(str(exc)) from exc
     s = summarize(read_result(path, load_flow=False))
@@ -488,9 +555,39 @@ def _run_predict(args) -> int:
     return 0
 
 
+# -- demo ---------------------------------------------------------------------------------------------------
+
+def _add_demo(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", default="demo_out", metavar="DIR", help="output folder (default demo_out)")
+    p.add_argument("--quick", action="store_true", help="shorter simulated sequences (about 2 minutes)")
+    p.add_argument("--mvsec", default=None, metavar="DIR",
+                   help="a real MVSEC folder (outdoor_day1, indoor_flying1-3: <seq>_data.hdf5, <seq>_gt.hdf5, "
+                        "<scene>_calib/) instead of the simulated default")
+    p.add_argument("--checkpoint", default=None, metavar="C",
+                   help="flow-network checkpoint (default: the one kept in learned/checkpoints/)")
+    p.add_argument("--jobs", type=int, default=2, metavar="J", help="solver worker processes (default 2)")
+    p.add_argument("--all-windows", action="store_true",
+                   help="score every window, not only MVSEC's evaluated sections")
+    p.add_argument("--no-real", action="store_true", help="skip the bundled real DAVIS 346 recording")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def _run_demo(args) -> int:
+    from scripts.demo import DemoError, run_demo
+
+    try:
+        run_demo(args.out, quick=args.quick, mvsec=args.mvsec, checkpoint=args.checkpoint, jobs=args.jobs,
+                 progress=not args.no_progress, all_windows=args.all_windows, real=not args.no_real)
+    except DemoError as exc:
+        raise CliError(str(exc)) from exc
+    return 0
+
+
 # -- the command table ------------------------------------------------------------------------------------
 
 COMMANDS = [
+    ("demo", "the main job: CMax solvers and the network side by side on simulated sequences (or --mvsec DIR)",
+     _add_demo, _run_demo),
     ("solve", "per-patch optical flow on every window of an event file", _add_solve, _run_solve),
     ("evaluate", "score a result file against MVSEC ground truth (metrics.json, figures)", _add_evaluate,
      _run_evaluate),

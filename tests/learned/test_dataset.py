@@ -126,3 +126,48 @@ def test_bad_input(sim_file, tmp_path):
     flat = EventWindowDataset(path, num_events=5, crop=(4, 16))
     with pytest.raises(ValueError, match="zero time"):
         flat[0]
+
+
+def test_random_flip_mirrors_events_and_is_seeded(sim_file):
+    plain = EventWindowDataset(sim_file, num_events=N, crop=CROP, num_bins=5, seed=4)
+    flipped = EventWindowDataset(sim_file, num_events=N, crop=CROP, num_bins=5, seed=4, random_flip=True)
+    seen = set()
+    for i in range(len(plain)):
+        a, b = plain[i], flipped[i]
+        fx, fy = flipped.flips(i)
+        seen.add((fx, fy))
+        assert b["flipped"].tolist() == [fx, fy]
+        want_x = (CROP[1] - 1) - a["x"] if fx else a["x"]
+        want_y = (CROP[0] - 1) - a["y"] if fy else a["y"]
+        assert torch.equal(b["x"], want_x) and torch.equal(b["y"], want_y) and torch.equal(b["tau"], a["tau"])
+        vol = a["volume"].flip(-1) if fx else a["volume"]
+        vol = vol.flip(-2) if fy else vol
+        torch.testing.assert_close(b["volume"], vol)
+        assert flipped.flips(i) == (fx, fy)  # the same draw every time
+    assert len(seen) > 1
+
+
+def test_teacher_flow_follows_crop_and_flips(sim_file, tmp_path):
+    from cmax.result_file import read_window_flow
+    from scripts.cli import main
+
+    teacher = tmp_path / "teacher.h5"
+    assert main(["solve", str(sim_file), "--window-events", str(N), "--out", str(teacher), "--no-progress"]) == 0
+    ds = EventWindowDataset(sim_file, num_events=N, crop=CROP, num_bins=5, seed=1, random_flip=True,
+                            random_crop=True, teacher_files=[teacher])
+    for i in range(len(ds)):
+        s = ds[i]
+        x0, y0 = s["crop_origin"].tolist()
+        want = read_window_flow(teacher, i)[:, y0:y0 + CROP[0], x0:x0 + CROP[1]] * (s["t1_s"] - s["t0_s"])
+        fx, fy = ds.flips(i)
+        if fx:
+            want = want[:, :, ::-1] * np.array([-1, 1]).reshape(2, 1, 1)
+        if fy:
+            want = want[:, ::-1, :] * np.array([1, -1]).reshape(2, 1, 1)
+        np.testing.assert_allclose(s["teacher"].numpy(), want, rtol=1e-6, atol=1e-6)
+    batch = collate_event_windows([ds[0], ds[1]])
+    assert batch["teacher"].shape == (2, 2, *CROP)
+    with pytest.raises(ValueError, match="windows of num_events=1000"):
+        EventWindowDataset(sim_file, num_events=1000, crop=CROP, teacher_files=[teacher])
+    with pytest.raises(ValueError, match="1 teacher files for 2 data files"):
+        EventWindowDataset([sim_file, sim_file], num_events=N, crop=CROP, teacher_files=[teacher])

@@ -147,3 +147,91 @@ def test_true_flow_beats_zero_flow():
         assert good[f"timestamp_{s}"] < zero[f"timestamp_{s}"]
         assert good[f"timestamp_{s}"].item() == pytest.approx(good["timestamp_3"].item(), rel=1e-5)
     assert good["loss"] < zero["loss"]
+
+
+def _translation_batch(h=64, w=80, flow=(8.0, -5.0), seed=0, n=4000):
+    win = make_window("translation", (h, w), flow=flow, seed=seed, max_events=n)
+    ev = win.events
+    t0, t1 = float(ev.t[0]), float(ev.t[-1])
+    batch = {"x": torch.tensor(ev.x), "y": torch.tensor(ev.y),
+             "tau": torch.tensor((ev.t - t0) / (t1 - t0)), "pol": torch.tensor((ev.p <= 0).astype(np.int64)),
+             "offsets": torch.tensor([0, len(ev)])}
+    per_window = np.array(flow) * (t1 - t0) / (win.t1_s - win.t0_s)
+    return batch, per_window
+
+
+def _constant(h, w, uv, nb=9):
+    f = torch.zeros(1, 2, h, w, dtype=torch.float64)
+    f[:, 0], f[:, 1] = uv[0] / (nb - 1), uv[1] / (nb - 1)
+    return f
+
+
+def test_soft_count_leaves_the_zero_flow_trap():
+    # raw events on integer pixels: the plain sum is lower at zero flow than a small step towards the true
+    # flow (the trap a gradient method cannot leave); with the soft count the step lowers the loss, and the
+    # true flow is the lowest of the flows along the way
+    h, w = 64, 80
+    batch, uv = _translation_batch(h, w)
+    assert torch.equal(batch["x"], torch.round(batch["x"]))
+
+    def loss(scale, normalize):
+        return flow_loss([_constant(h, w, uv * scale)], batch, num_bins=9, lambda_smooth=0.0, eps=0.01,
+                         normalize=normalize, canvas_margin_px=16)["timestamp"].item()
+
+    assert loss(0.0, "none") < loss(0.05, "none")
+    assert loss(0.05, "soft") < loss(0.0, "soft")
+    assert loss(1.0, "soft") < min(loss(s, "soft") for s in (0.0, 0.05, 0.25, 0.5, 0.8, 1.25))
+
+
+def test_zero_flow_normalisation_reads_as_a_fraction_of_zero_flow():
+    h, w = 64, 80
+    batch, uv = _translation_batch(h, w)
+    at = {s: flow_loss([_constant(h, w, uv * s)], batch, num_bins=9, lambda_smooth=0.0, eps=0.05,
+                       normalize="zero_flow")["timestamp"].item() for s in (0.0, 1.0)}
+    plain = {s: flow_loss([_constant(h, w, uv * s)], batch, num_bins=9, lambda_smooth=0.0, eps=0.05,
+                          normalize="none")["timestamp"].item() for s in (0.0, 1.0)}
+    assert at[0.0] == pytest.approx(1.0)
+    assert at[1.0] == pytest.approx(plain[1.0] / plain[0.0], rel=1e-9)
+    with pytest.raises(ValueError, match="normalize must be"):
+        flow_loss([_constant(h, w, uv)], batch, num_bins=9, normalize="median")
+
+
+def test_canvas_margin_stops_push_out():
+    # without a margin, events warped out of the image are dropped and lower the loss; with a margin wider
+    # than the push they stay counted
+    h, w = 64, 80
+    batch, _ = _translation_batch(h, w)
+
+    def loss(flow, margin):
+        return flow_loss([flow], batch, num_bins=9, lambda_smooth=0.0, eps=0.01, normalize="none",
+                         canvas_margin_px=margin)["timestamp"].item()
+
+    zero = _constant(h, w, (0.0, 0.0))
+    small_push = _constant(h, w, (-12.0, 0.0))
+    assert loss(small_push, 0) < loss(small_push, 16)  # events leaving the image are dropped only without it
+    assert loss(zero, 16) == pytest.approx(loss(zero, 0))  # nothing leaves: the margin changes nothing
+
+
+def test_teacher_loss():
+    from learned.losses import teacher_loss
+
+    h, w, nb = 32, 48, 5
+    rng = np.random.default_rng(3)
+    n = 300
+    batch = {"x": torch.tensor(rng.uniform(0, w - 1, n)), "y": torch.tensor(rng.uniform(0, h - 1, n)),
+             "offsets": torch.tensor([0, 120, n])}
+    teacher = torch.tensor(rng.normal(0, 2, (2, 2, h, w)))
+    batch["teacher"] = teacher
+    exact = [torch.nn.functional.avg_pool2d(teacher, 2) / 2 / (nb - 1), teacher / (nb - 1)]
+    # coarse flows are compared after upsampling: only the finest equals the teacher exactly
+    fine_only = teacher_loss([teacher / (nb - 1)], batch, nb)
+    assert fine_only.item() == pytest.approx(1e-2, rel=1e-6)  # sqrt(0 + eps^2)
+    off = teacher_loss([teacher / (nb - 1) + 0.25], batch, nb)  # every component 1 px (0.25 x (nb - 1)) off
+    assert off.item() == pytest.approx(np.sqrt(1.0 + 1e-4), rel=1e-6)
+    flows = [e.clone().requires_grad_(True) for e in exact]
+    teacher_loss(flows, batch, nb).backward()
+    assert all(f.grad is not None and torch.isfinite(f.grad).all() for f in flows)
+    with pytest.raises(KeyError, match="teacher"):
+        teacher_loss(flows, {k: v for k, v in batch.items() if k != "teacher"}, nb)
+    with pytest.raises(ValueError, match="teacher has shape"):
+        teacher_loss([torch.zeros(2, 2, h, w + 16)], batch, nb)

@@ -159,13 +159,14 @@ def test_opcheck():
     u.requires_grad_(True)
     v.requires_grad_(True)
     op = torch.ops.cmax_learned.timestamp_loss.default
-    for offs, refs, norm in (([0, 50], [0.0, 1.0], True), ([0, 20, 20, 50], [0.5], False)):
+    for offs, refs, norm in (([0, 50], [0.0, 1.0], "touched"), ([0, 20, 20, 50], [0.5], "none"),
+                             ([0, 30, 50], [0.0, 1.0], "soft")):
         torch.library.opcheck(op, (x, y, tau, pol, u, v, torch.tensor(offs), H, W, refs, 1e-9, norm))
     torch.library.opcheck(op, (x, y, tau, pol, u.detach(), v.detach(), torch.tensor([0, 50]), H, W, [0.0, 1.0],
-                               1e-9, True, False))
+                               1e-9, "touched", False))
     torch.library.opcheck(op, (x.float(), y.float(), tau.float(), pol, u.detach().float().requires_grad_(),
                                v.detach().float().requires_grad_(), torch.tensor([0, 50]), H, W, [0.0, 1.0],
-                               1e-9, True))
+                               1e-9, "touched"))
     gu, gv = torch.randn(50, dtype=torch.float64), torch.randn(50, dtype=torch.float64)
     torch.library.opcheck(torch.ops.cmax_learned.scale_segments.default,
                           (torch.tensor([2.0, -1.0, 0.5], dtype=torch.float64), torch.tensor([0, 20, 20, 50]), gu, gv))
@@ -291,5 +292,5 @@ def test_no_grad_skips_the_gradient_pass_with_the_same_value():
             for s in (slice(0, 25), slice(25, 60))]
     np.testing.assert_array_equal(also.numpy(), want)
     _, gu, gv = torch.ops.cmax_learned.timestamp_loss(x, y, tau, pol, u, v, torch.tensor([0, 60]), H, W,
-                                                      [0.0, 1.0], 1e-9, True, False)
+                                                      [0.0, 1.0], 1e-9, "touched", False)
     assert not gu.any() and not gv.any()

@@ -56,7 +56,7 @@ def _assert_twins(arrays, offsets=None, weights=None, **kw):
 
 
 @pytest.mark.parametrize("seed", [0, 1])
-@pytest.mark.parametrize("normalize", [True, False])
+@pytest.mark.parametrize("normalize", [True, False, "soft"])
 @pytest.mark.parametrize("refs", [(0.0,), (0.0, 1.0), (0.0, 0.4, 1.0)])
 def test_random_inputs_equal_numba(seed, normalize, refs):
     arrays = _random(seed, 300)

@@ -83,9 +83,9 @@ def test_nan_stops_keeps_last_good_checkpoint_and_resume_recovers(straight, sim_
     real = train_mod._loss_fn
     calls = {"n": 0}
 
-    def poisoned(flows, batch, config):
+    def poisoned(flows, batch, config, step=0):
         calls["n"] += 1
-        out = real(flows, batch, config)
+        out = real(flows, batch, config, step)
         if calls["n"] == 5:
             out["loss"] = out["loss"] * float("nan")
         return out
@@ -194,3 +194,53 @@ def test_dataloader_workers_and_progress_bar_give_the_same_run(straight, sim_fil
     s = train(dataclasses.replace(CFG, num_workers=2), sim_file, tmp_path, progress=True)
     assert s["losses"] == summary["losses"]
     assert "train" in capsys.readouterr().err  # the tqdm bar
+
+
+def test_teacher_term_schedule_resume_and_config(sim_file, tmp_path):
+    from learned.train import teacher_weight_at
+    from scripts.cli import main
+
+    teacher = tmp_path / "teacher.h5"
+    assert main(["solve", str(sim_file), "--window-events", str(CFG.num_events), "--out", str(teacher),
+                 "--no-progress"]) == 0
+    cfg = dataclasses.replace(CFG, teacher_files=(str(teacher),), teacher_weight=0.5, teacher_steps=4,
+                              random_flip=True)
+    assert [teacher_weight_at(cfg, s) for s in range(6)] == [0.5, 0.375, 0.25, 0.125, 0.0, 0.0]
+    full = train(cfg, sim_file, tmp_path / "a", progress=False)
+    rows = _rows(tmp_path / "a" / "metrics.csv")
+    head = rows[0]
+    weights = [float(r[head.index("teacher_weight")]) for r in rows[1:]]
+    assert weights == [0.5, 0.375, 0.25, 0.125, 0.0, 0.0]
+    assert all(float(r[head.index("teacher")]) > 0 for r in rows[1:])
+    # the loss holds the weighted teacher term: loss = timestamp + smooth + w * teacher
+    for r in rows[1:]:
+        total = sum(float(r[head.index(k)]) for k in ("timestamp", "smooth"))
+        total += float(r[head.index("teacher_weight")]) * float(r[head.index("teacher")])
+        assert float(r[head.index("loss")]) == pytest.approx(total, rel=1e-5)
+    # resume mid-schedule continues the same curve
+    train(dataclasses.replace(cfg, steps=3), sim_file, tmp_path / "b", progress=False)
+    resumed = train(cfg, sim_file, tmp_path / "b", resume=True, progress=False)
+    assert resumed["losses"] == full["losses"][3:]
+    with pytest.raises(ValueError, match="teacher_weight > 0 needs teacher_files"):
+        train(TrainConfig(teacher_weight=1.0, teacher_steps=10), sim_file, tmp_path / "c", progress=False)
+    with pytest.raises(ValueError, match="teacher_steps >= 1"):
+        TrainConfig(teacher_weight=1.0)
+    with pytest.raises(ValueError, match="loss_normalize"):
+        TrainConfig(loss_normalize="mean")
+
+
+def test_export_checkpoint_predicts_the_same(straight, sim_file, tmp_path):
+    from learned.predict import predict
+    from learned.train import export_checkpoint
+
+    _, run = straight
+    slim = export_checkpoint(run / "checkpoint.pt", tmp_path / "slim.pt")
+    assert slim.stat().st_size < 0.6 * (run / "checkpoint.pt").stat().st_size
+    a = predict(run / "checkpoint.pt", sim_file, 1, tmp_path / "a.h5", progress=False)
+    b = predict(slim, sim_file, 1, tmp_path / "b.h5", progress=False)
+    import numpy as np
+
+    from cmax.result_file import read_result
+
+    np.testing.assert_array_equal(read_result(a).flow_px_per_s, read_result(b).flow_px_per_s)
+    assert "optimizer" not in load_checkpoint(slim)

@@ -10,7 +10,7 @@ import h5py
 import numpy as np
 import pytest
 
-from cmax.mvsec import write_mvsec_data
+from cmax.mvsec import MvsecData, write_mvsec_data
 from cmax.result_file import REQUIRED_KEYS, read_result
 from scripts.cli import main
 
@@ -171,6 +171,22 @@ def test_solve_mvsec_frames(tmp_path, capsys):
     assert (r4.t0_s[0], r4.t1_s[0]) == (ts[0], ts[4]) and r4.attrs["dt_frames"] == 4
 
 
+def test_solve_mvsec_by_event_count(tmp_path, capsys):
+    path, _ = _mvsec(tmp_path)
+    out = tmp_path / "count.h5"
+    rc, _, err = _run(capsys, path, "--out", out, "--window-events", 700)
+    assert rc == 0, err
+    r = _check_result_file(out, 3000 // 700)
+    assert r.attrs["windowing"] == "events" and r.attrs["window_events"] == 700
+    np.testing.assert_array_equal(r.event_i0, np.arange(4) * 700)
+    np.testing.assert_array_equal(r.event_i1, np.arange(1, 5) * 700)
+    ev = MvsecData(path).events(0, 3000)
+    np.testing.assert_array_equal(r.t0_s, ev.t[r.event_i0])  # first and last event of each window
+    np.testing.assert_array_equal(r.t1_s, ev.t[r.event_i1 - 1])
+    rc, _, err = _run(capsys, path, "--out", tmp_path / "x.h5", "--window-events", 700, "--dt", 4)
+    assert rc == 2 and "--dt applies to frame windows" in err
+
+
 def _truncated(tmp_path):
     path, _ = _mvsec(tmp_path, name="full_data.hdf5")
     cut = tmp_path / "cut_data.hdf5"
@@ -212,7 +228,7 @@ def _missing_key(tmp_path):
         (lambda p: _mvsec(p)[0], ["--sensor-size", "260", "346"], "does not match the file's frames, 48x64"),
         (lambda p: _mvsec(p)[0], ["--camera", "right"], "camera 'right' absent"),
         (_no_frames, ["--sensor-size", "20", "20"], "davis/left/events: rows [0, "),
-        (lambda p: _mvsec(p)[0], ["--window-ms", "10"], "is split at its grayscale frames"),
+        (lambda p: _mvsec(p)[0], ["--window-ms", "10"], "--window-ms applies to .npz input"),
     ],
 )
 def test_bad_input_one_line_status_2(tmp_path, capsys, make, extra, message):

@@ -1,0 +1,176 @@
+"""Trajectories from concatenated window poses, and the figure comparing GT, the classical solver and the
+network (the paper's Fig. "Estimated trajectory ... by concatenating egomotion predictions").
+
+A result file (:mod:`cmax.result_file`) with ``angular_velocity_rad_per_s`` (K, 3) and
+``linear_velocity`` (K, 3) gives each window's relative pose ``R = exp(hat(w) (t1 - t0))``,
+``t = v (t1 - t0)`` (the convention of :mod:`eval.evaluate`). :func:`trajectory_from_result` chains the
+windows that follow each other (a window starting where the previous one ended, within ``tol_s``;
+overlapping windows are skipped; after a gap or a flagged window the chain restarts from the GT pose)
+from the GT pose at the first window's start:
+
+* ``scale="metric"``: translations as predicted (a metric method: stereo solver, the egodepth network);
+* ``scale="gt"``: each translation rescaled to the GT translation's length (a monocular method, whose
+  translation is a direction only; the paper's SFMLearner "with GT scale").
+
+:func:`save_trajectory_comparison_figure` draws the GT and any number of estimated trajectories (top
+view x-z, side view x-y, and the distance from the start against time); :func:`compare_trajectories`
+does both for a GT file and a ``{label: result file}`` mapping.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+
+from cmax.result_file import read_result
+from eval.figures import FigureError, save_figure_png
+from eval.metrics import pose_at, relative_pose
+from eval.mvsec_gt import MvsecGT
+
+__all__ = ["compare_trajectories", "save_trajectory_comparison_figure", "trajectory_from_result"]
+
+_SCALES = ("metric", "gt")
+
+
+def _rotvec_to_matrix(rv: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_rotvec(np.asarray(rv, dtype=np.float64)).as_matrix()
+
+
+def trajectory_from_result(result_path: str | os.PathLike, gt_path: str | os.PathLike, scale: str = "metric",
+                           tol_s: float = 1e-6) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(gt_xyz (M, 3), est_xyz (M, 3), t_s (M,))``: GT and estimated camera positions (world frame, m) at
+    the ends of the chained windows of a result file (see the module docstring).
+
+    Raises:
+        ValueError: unknown ``scale``; a result without ``angular_velocity_rad_per_s`` /
+            ``linear_velocity`` (naming the file and key); a GT file without poses; no window inside
+            the GT poses' time range.
+    """
+    if scale not in _SCALES:
+        raise ValueError(f"scale must be one of {_SCALES}, got {scale!r}")
+    res = read_result(result_path, load_flow=False)
+    for key in ("angular_velocity_rad_per_s", "linear_velocity"):
+        if key not in res.extras:
+            raise ValueError(f"{result_path}: {key}: missing key (a trajectory needs an egomotion result)")
+    gt = MvsecGT(gt_path)
+    if not gt.has("pose"):
+        raise ValueError(f"{gt_path}: davis/left/pose: missing key (the GT trajectory)")
+    pts, poses = gt.pose_ts, gt.poses()
+    w_all = np.asarray(res.extras["angular_velocity_rad_per_s"], np.float64)
+    v_all = np.asarray(res.extras["linear_velocity"], np.float64)
+    gt_xyz, est_xyz, ts = [], [], []
+    last_t1, T_est = None, None
+    for k in range(len(res)):
+        t0, t1 = float(res.t0_s[k]), float(res.t1_s[k])
+        ok = res.status[k] == "ok" and np.all(np.isfinite(w_all[k])) and np.all(np.isfinite(v_all[k]))
+        if not (ok and pts[0] <= t0 and t1 <= pts[-1]):
+            last_t1 = None  # the chain restarts after this window
+            continue
+        if last_t1 is not None and t0 < last_t1 - tol_s:
+            continue  # overlaps the previous window
+        T0, T1 = pose_at(pts, poses, t0), pose_at(pts, poses, t1)
+        if last_t1 is None or abs(t0 - last_t1) > tol_s:
+            T_est = T0.copy()
+            gt_xyz.append(T0[:3, 3])
+            est_xyz.append(T_est[:3, 3].copy())
+            ts.append(t0)
+        step = np.eye(4)
+        step[:3, :3] = _rotvec_to_matrix(w_all[k] * (t1 - t0))
+        t = v_all[k] * (t1 - t0)
+        if scale == "gt":
+            n = np.linalg.norm(t)
+            t = t / n * np.linalg.norm(relative_pose(T0, T1)[:3, 3]) if n > 0 else np.zeros(3)
+        step[:3, 3] = t
+        T_est = T_est @ step
+        gt_xyz.append(T1[:3, 3])
+        est_xyz.append(T_est[:3, 3].copy())
+        ts.append(t1)
+        last_t1 = t1
+    if not ts:
+        raise ValueError(f"{result_path}: no ok window lies inside the GT poses' time range of {gt_path}")
+    return np.array(gt_xyz), np.array(est_xyz), np.array(ts)
+
+
+def _xyz(name: str, a) -> np.ndarray:
+    p = np.asarray(a, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3 or p.shape[0] < 1 or not np.all(np.isfinite(p)):
+        raise FigureError(f"{name}: expected finite positions of shape (N, 3) with N >= 1, got {p.shape}")
+    return p
+
+
+_COLORS = ("tab:blue", "tab:green", "tab:orange", "tab:purple", "tab:brown")
+
+
+def save_trajectory_comparison_figure(path: str | os.PathLike, gt_xyz, estimates: Mapping[str, tuple],
+                                      t_gt_s=None, title: str | None = None) -> Path:
+    """PNG of the GT trajectory (red, as the paper) and estimated ones.
+
+    Args:
+        gt_xyz: (N, 3) GT positions [m]. estimates: ``{label: (xyz (M, 3), t_s (M,) or None)}``.
+        t_gt_s: (N,) GT times [s] (default the sample index; estimates without times use theirs).
+    Panels: x-y and x-z (world frame; the simulator's z is up, so x-y is the top view), and the distance
+    from the GT start against time.
+    """
+    from eval.figures import _pyplot
+
+    plt = _pyplot()
+    gt = _xyz("gt_xyz", gt_xyz)
+    t_gt = np.arange(gt.shape[0], dtype=np.float64) if t_gt_s is None else np.asarray(t_gt_s, np.float64)
+    if t_gt.shape != (gt.shape[0],):
+        raise FigureError(f"t_gt_s: expected shape ({gt.shape[0]},), got {t_gt.shape}")
+    if not estimates:
+        raise FigureError("estimates: at least one estimated trajectory is needed")
+    origin, t_ref = gt[0], t_gt[0]
+    fig, axes = plt.subplots(1, 3, figsize=(14.0, 4.2))
+    for ax, (i, j) in zip(axes[:2], ((0, 1), (0, 2)), strict=True):
+        ax.plot(gt[:, i], gt[:, j], "-", color="tab:red", lw=1.8, label="GT")
+        ax.plot(gt[0, i], gt[0, j], "o", color="k", ms=4)
+    axes[2].plot(t_gt - t_ref, np.linalg.norm(gt - origin, axis=1), "-", color="tab:red", lw=1.8, label="GT")
+    summary = []
+    for c, (label, (xyz, t_s)) in enumerate(estimates.items()):
+        est = _xyz(f"estimates[{label!r}]", xyz)
+        t = np.arange(est.shape[0], dtype=np.float64) + t_ref if t_s is None else np.asarray(t_s, np.float64)
+        if t.shape != (est.shape[0],):
+            raise FigureError(f"estimates[{label!r}]: times of shape {t.shape} for {est.shape[0]} positions")
+        color = _COLORS[c % len(_COLORS)]
+        for ax, (i, j) in zip(axes[:2], ((0, 1), (0, 2)), strict=True):
+            ax.plot(est[:, i], est[:, j], "--", color=color, lw=1.2, label=label)
+        axes[2].plot(t - t_ref, np.linalg.norm(est - origin, axis=1), "--", color=color, lw=1.2, label=label)
+        summary.append(f"{label}: end {np.linalg.norm(est[-1] - gt[min(len(gt), len(est)) - 1]):.3g} m from GT")
+    for ax, (i, j) in zip(axes[:2], ((0, 1), (0, 2)), strict=True):
+        ax.set_xlabel(f"{'xyz'[i]} [m]")
+        ax.set_ylabel(f"{'xyz'[j]} [m]")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    axes[2].set_xlabel("time [s]" if t_gt_s is not None else "sample")
+    axes[2].set_ylabel("distance from the start [m]")
+    axes[2].grid(alpha=0.3)
+    axes[2].legend(fontsize=7)
+    fig.suptitle((title + ": " if title else "") + "; ".join(summary), fontsize=9)
+    fig.tight_layout()
+    return save_figure_png(fig, path)
+
+
+def compare_trajectories(gt_path: str | os.PathLike, results: Mapping[str, str | os.PathLike | tuple],
+                         out_png: str | os.PathLike, title: str | None = None) -> Path:
+    """Write the comparison figure of the GT and each result's chained trajectory.
+
+    ``results``: ``{label: result file}`` (metric scale) or ``{label: (result file, scale)}`` with scale
+    ``"metric"`` or ``"gt"``. The GT curve is the one of the longest chain.
+    """
+    estimates, best = {}, None
+    for label, spec in results.items():
+        path, scale = (spec, "metric") if isinstance(spec, (str, os.PathLike)) else spec
+        gt_xyz, est_xyz, ts = trajectory_from_result(path, gt_path, scale)
+        estimates[label] = (est_xyz, ts)
+        if best is None or gt_xyz.shape[0] > best[0].shape[0]:
+            best = (gt_xyz, ts)
+    if best is None:
+        raise FigureError("results: at least one result file is needed")
+    return save_trajectory_comparison_figure(out_png, best[0], estimates, best[1], title)

@@ -1,0 +1,163 @@
+"""Flow from disparity and pose through a rectified stereo camera (Zhu et al. 2019, sec. 3.4.1), in torch.
+
+The egomotion + depth network (:class:`learned.egodepth_network.EgoDepthNet`) predicts, per window, the
+Euler angles ``(psi, beta, phi)`` (radians) and the translation ``T`` (metres) of the camera motion
+over the window, and a disparity ``d`` (px) per pixel. With the rectified intrinsics ``K`` (``fx, fy,
+cx, cy``), the stereo baseline ``b`` (m) and the focal length ``f = fx``, each pixel ``(x, y)`` (x =
+column, pixel centres at integer coordinates) moves to (the paper's equations)::
+
+    P      = (f b / d) K^-1 (x, y, 1)^T              depth Z = f b / d
+    (x*, y*) = K pi(R P + T),   pi(X, Y, Z) = (X / Z, Y / Z)
+    (u, v)  = ((x*, y*) - (x, y)) / (B - 1)           px per bin (the volume's B bins span the window)
+
+Conventions (documented once, used everywhere in the egodepth code):
+
+* ``R = R_z(phi) R_y(beta) R_x(psi)`` (rotations about the camera's x, y, z axes, applied x first).
+* ``(R, T)`` maps a point's coordinates in the camera frame at the window's start to those at its end:
+  ``P_end = R P_start + T``. The camera's own relative pose ``T_c0_c1 = inv(T_w_c0) T_w_c1`` (what
+  ``cmax evaluate`` compares with) is therefore ``R_rel = R^T``, ``t_rel = -R^T T``
+  (:func:`pose_to_relative_motion`).
+* The transformed depth is clamped below at ``min_depth_m`` (a point brought behind the camera would
+  otherwise flip through infinity); this only matters for absurd poses.
+
+Intrinsics are per sample, ``(N, 4)`` = ``(fx, fy, cx, cy)`` in the pixel frame of the network input
+(a crop at origin ``(x0, y0)`` has ``cx - x0, cy - y0``, :func:`crop_intrinsics`).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import Tensor
+from torch.nn import functional as F
+
+__all__ = [
+    "crop_intrinsics",
+    "depth_from_disparity",
+    "euler_to_matrix",
+    "flow_from_disparity_pose",
+    "pose_to_relative_motion",
+    "rotation_matrix_to_rotvec",
+    "upsample_disparity",
+]
+
+
+def euler_to_matrix(angles: Tensor) -> Tensor:
+    """Rotation matrices (N, 3, 3) of Euler angles (N, 3) = (psi, beta, phi) [rad] about x, y, z:
+    ``R = R_z(phi) R_y(beta) R_x(psi)``."""
+    if angles.dim() != 2 or angles.shape[1] != 3:
+        raise ValueError(f"angles must be (N, 3) (psi, beta, phi), got shape {tuple(angles.shape)}")
+    a, b, c = angles[:, 0], angles[:, 1], angles[:, 2]
+    ca, sa, cb, sb, cc, sc = torch.cos(a), torch.sin(a), torch.cos(b), torch.sin(b), torch.cos(c), torch.sin(c)
+    one, zero = torch.ones_like(a), torch.zeros_like(a)
+    rx = torch.stack([one, zero, zero, zero, ca, -sa, zero, sa, ca], 1).view(-1, 3, 3)
+    ry = torch.stack([cb, zero, sb, zero, one, zero, -sb, zero, cb], 1).view(-1, 3, 3)
+    rz = torch.stack([cc, -sc, zero, sc, cc, zero, zero, zero, one], 1).view(-1, 3, 3)
+    return rz @ ry @ rx
+
+
+def crop_intrinsics(fx: float, fy: float, cx: float, cy: float, crop_origin) -> Tensor:
+    """(N, 4) float64 intrinsics ``(fx, fy, cx - x0, cy - y0)`` of crops at origins (N, 2) = (x0, y0)."""
+    org = torch.as_tensor(crop_origin, dtype=torch.float64).reshape(-1, 2)
+    n = org.shape[0]
+    out = torch.empty(n, 4, dtype=torch.float64)
+    out[:, 0], out[:, 1] = float(fx), float(fy)
+    out[:, 2] = float(cx) - org[:, 0]
+    out[:, 3] = float(cy) - org[:, 1]
+    return out
+
+
+def _check_intrinsics(intrinsics: Tensor, n: int) -> Tensor:
+    k = torch.as_tensor(intrinsics)
+    if k.dim() == 1 and k.shape[0] == 4:
+        k = k.unsqueeze(0).expand(n, 4)
+    if k.shape != (n, 4):
+        raise ValueError(f"intrinsics must be (N, 4) = ({n}, 4) (fx, fy, cx, cy) or (4,), got {tuple(k.shape)}")
+    return k
+
+
+def depth_from_disparity(disp_px: Tensor, focal_px: float, baseline_m: float) -> Tensor:
+    """Depth ``Z = f b / d`` [m] of disparities [px] (any shape, d > 0)."""
+    if not (baseline_m > 0 and focal_px > 0):
+        raise ValueError(f"depth from disparity needs focal_px > 0 and baseline_m > 0, got {focal_px}, {baseline_m}")
+    return (float(focal_px) * float(baseline_m)) / disp_px
+
+
+def upsample_disparity(disp: Tensor, size: tuple[int, int]) -> Tensor:
+    """Disparity (N, C, h, w) in px of its grid -> (N, C, H, W) in px of the (H, W) grid: bilinear
+    (``align_corners=False``, as :func:`learned.losses.upsample_flow`) times ``W / w``."""
+    if disp.dim() != 4:
+        raise ValueError(f"disparity must be (N, C, h, w), got shape {tuple(disp.shape)}")
+    h, w = disp.shape[2], disp.shape[3]
+    big_h, big_w = int(size[0]), int(size[1])
+    if (h, w) == (big_h, big_w):
+        return disp
+    return F.interpolate(disp, size=(big_h, big_w), mode="bilinear", align_corners=False) * (big_w / w)
+
+
+def flow_from_disparity_pose(disp_px: Tensor, pose: Tensor, intrinsics: Tensor, baseline_m, num_bins: int,
+                             min_depth_m: float = 1e-3, min_disparity_px: float = 1e-4) -> Tensor:
+    """Dense flow (N, 2, H, W) in **px per bin** of a disparity (N, 1, H, W) [px, > 0] and a pose (N, 6)
+    = (psi, beta, phi [rad], T [m]) through the camera (see the module docstring for the equations).
+
+    ``intrinsics``: (N, 4) or (4,) ``(fx, fy, cx, cy)`` of the disparity's pixel grid; ``baseline_m``: a
+    number or (N,); ``num_bins``: B of the volume (B - 1 bins span the window). Disparities below
+    ``min_disparity_px`` are clamped to it (a saturated sigmoid would otherwise put points at infinity
+    and make the flow NaN). Differentiable in ``disp_px`` and ``pose``; computed in their dtype.
+    """
+    if disp_px.dim() != 4 or disp_px.shape[1] != 1:
+        raise ValueError(f"disparity must be (N, 1, H, W), got shape {tuple(disp_px.shape)}")
+    n, _, h, w = disp_px.shape
+    if pose.shape != (n, 6):
+        raise ValueError(f"pose must be (N, 6) = ({n}, 6), got {tuple(pose.shape)}")
+    if int(num_bins) < 2:
+        raise ValueError(f"num_bins must be >= 2, got {num_bins}")
+    dtype, device = disp_px.dtype, disp_px.device
+    k = _check_intrinsics(intrinsics, n).to(dtype=dtype, device=device)
+    b = torch.as_tensor(baseline_m, dtype=dtype, device=device).reshape(-1)
+    if b.shape[0] == 1:
+        b = b.expand(n)
+    if b.shape[0] != n:
+        raise ValueError(f"baseline_m must be a number or ({n},), got shape {tuple(b.shape)}")
+    fx, fy, cx, cy = (k[:, i].view(n, 1, 1) for i in range(4))
+    ys, xs = torch.meshgrid(torch.arange(h, dtype=dtype, device=device), torch.arange(w, dtype=dtype, device=device),
+                            indexing="ij")
+    z = (fx * b.view(n, 1, 1)) / disp_px[:, 0].clamp(min=float(min_disparity_px))  # (N, H, W): Z = f b / d
+    px = (xs - cx) / fx * z
+    py = (ys - cy) / fy * z
+    pts = torch.stack([px, py, z], 1).view(n, 3, h * w)
+    rot = euler_to_matrix(pose[:, :3])
+    moved = rot @ pts + pose[:, 3:].unsqueeze(2)  # (N, 3, HW)
+    zm = moved[:, 2].clamp(min=float(min_depth_m))
+    xs_new = fx.view(n, 1) * moved[:, 0] / zm + cx.view(n, 1)
+    ys_new = fy.view(n, 1) * moved[:, 1] / zm + cy.view(n, 1)
+    flow = torch.stack([xs_new.view(n, h, w) - xs, ys_new.view(n, h, w) - ys], 1)
+    return flow / float(int(num_bins) - 1)
+
+
+def pose_to_relative_motion(pose) -> tuple[np.ndarray, np.ndarray]:
+    """The camera's relative pose ``(R_rel (N, 3, 3), t_rel (N, 3))`` over the window (``T_c0_c1``, the
+    convention of :mod:`eval.evaluate`) from network poses (N, 6): ``R_rel = R^T``, ``t_rel = -R^T T``."""
+    p = torch.as_tensor(pose, dtype=torch.float64).reshape(-1, 6)
+    r = euler_to_matrix(p[:, :3])
+    rt = r.transpose(1, 2)
+    t = -(rt @ p[:, 3:].unsqueeze(2))[:, :, 0]
+    return rt.numpy(), t.numpy()
+
+
+def rotation_matrix_to_rotvec(r) -> np.ndarray:
+    """Rotation vectors (N, 3) (axis times angle, rad) of rotation matrices (N, 3, 3) (log map; angles
+    below pi)."""
+    m = np.asarray(r, dtype=np.float64).reshape(-1, 3, 3)
+    out = np.zeros((m.shape[0], 3))
+    for i, ri in enumerate(m):
+        cos = min(max((np.trace(ri) - 1.0) / 2.0, -1.0), 1.0)
+        angle = math.acos(cos)
+        vee = np.array([ri[2, 1] - ri[1, 2], ri[0, 2] - ri[2, 0], ri[1, 0] - ri[0, 1]])
+        if angle < 1e-8:
+            out[i] = 0.5 * vee
+        else:
+            out[i] = vee * (angle / (2.0 * math.sin(angle)))
+    return out

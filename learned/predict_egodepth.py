@@ -1,0 +1,159 @@
+"""Egomotion, depth and flow of a trained egomotion + depth network (:mod:`learned.train_egodepth`) on
+the frame windows of an MVSEC-format file, written as the common result file (:mod:`cmax.result_file`)
+so that ``cmax evaluate`` scores flow, ARPE / ARRE and depth for the network the same way as for the
+classical egomotion solvers.
+
+Windows and network input: as :mod:`learned.predict` (grayscale frame ``i`` to ``i + dt``, the
+``num_events`` left-camera events centred on the window). Per window:
+
+* **pose** from the central crop of the training size (``region="crop"``, the default: the pose head
+  sees the 16 x 16 bottleneck it was trained on) or from the whole sensor (``region="full"``);
+* **disparity** (px) from the whole sensor, zero-padded at the bottom / right to a multiple of 16 and
+  cropped back (the disparity decoder is fully convolutional and its scale is fixed in px), so that
+  depth and flow cover every pixel;
+* ``depth_m`` (H, W) = ``f b / d`` with the camera's ``f = fx`` and baseline ``b`` (the checkpoint's
+  training cameras, or ``calib``);
+* ``flow_px_per_s`` (2, H, W): the rigid flow of that depth and pose
+  (:func:`learned.egodepth_geometry.flow_from_disparity_pose`, px per bin) times
+  ``(B - 1) / (t_N - t_0)``;
+* ``angular_velocity_rad_per_s`` (3,) and ``linear_velocity`` (3,) [m/s]: the camera's relative pose
+  over the input span (``R_rel = R^T``, ``t_rel = -R^T T``,
+  :func:`learned.egodepth_geometry.pose_to_relative_motion`) divided by ``t_N - t_0``: the log map of
+  ``R_rel`` and ``t_rel``, which :mod:`eval.evaluate` turns back into the window's relative pose;
+* extras ``pose_euler_rad``, ``pose_translation_m`` (the network's raw output), ``input_t0_s``,
+  ``input_t1_s``, ``input_num_events``.
+
+Flagged windows (``too_few_events``, ``zero_duration``) have zero flow and NaN velocities / depth.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from cmax.camera import PinholeCamera
+from cmax.mvsec import MvsecData
+from cmax.result_file import ResultWriter, WindowRecord
+
+from .egodepth_geometry import flow_from_disparity_pose, pose_to_relative_motion, rotation_matrix_to_rotvec
+from .predict import check_predict_args, input_count, window_input
+from .train_egodepth import egodepth_model_from_checkpoint, load_egodepth_checkpoint, load_stereo_cameras
+from .volume import event_volume
+
+__all__ = ["predict_egodepth"]
+
+
+
+def _checkpoint_cameras(ckpt: dict, calib) -> tuple[PinholeCamera, float, str]:
+    if calib is not None:
+        left, right, path = load_stereo_cameras(calib)
+        return left, right.baseline_m, str(Path(path).resolve())
+    c = ckpt["cameras"]
+    left = PinholeCamera(c["left"]["fx"], c["left"]["fy"], c["left"]["cx"], c["left"]["cy"],
+                         tuple(c["left"]["sensor_size"]))
+    return left, float(c["right"]["baseline_m"]), str(c.get("calib", "checkpoint"))
+
+
+def _volume(ev, x0: int, y0: int, h: int, w: int, in_h: int, in_w: int, bins: int, t0: float, t1: float):
+    xs = ev.x.astype(np.float32) - np.float32(x0)
+    ys = ev.y.astype(np.float32) - np.float32(y0)
+    keep = (xs >= 0) & (xs <= w - 1) & (ys >= 0) & (ys <= h - 1)
+    return event_volume(torch.from_numpy(xs[keep]), torch.from_numpy(ys[keep]), torch.from_numpy(ev.t[keep].copy()),
+                        torch.from_numpy(ev.p[keep].copy()), bins, in_h, in_w, t0_s=t0, t1_s=t1)
+
+
+def predict_egodepth(checkpoint: str | os.PathLike, data_file: str | os.PathLike, dt: int, out: str | os.PathLike, *,
+                     num_events: int | None = None, region: str = "crop", calib: str | os.PathLike | None = None,
+                     frame_step: int = 1, device: str = "cpu", progress: bool = True) -> Path:
+    """Predict egomotion, depth and flow on every frame window of ``data_file`` (left camera) and write
+    the result file ``out`` (see the module docstring).
+
+    Args:
+        checkpoint: a ``checkpoint.pt`` of :func:`learned.train_egodepth.train_egodepth`.
+        data_file: MVSEC-format ``*_data.hdf5``. dt: window length in grayscale frames. out: result file.
+        num_events: events per network input (default the training ``num_events``).
+        region: where the pose is predicted from: ``"crop"`` or ``"full"``.
+        calib: a stereo calibration (camchain or folder) to use instead of the checkpoint's cameras.
+        frame_step, device, progress: as :func:`learned.predict.predict`.
+
+    Raises:
+        learned.train.CheckpointError: not an egodepth checkpoint (a flow checkpoint is named as such).
+        ValueError: bad arguments; a calibration of another sensor size; a crop larger than the sensor.
+    """
+    dt, out, data_file = check_predict_args(region, dt, out, data_file)
+    ckpt = load_egodepth_checkpoint(checkpoint)
+    model = egodepth_model_from_checkpoint(ckpt, checkpoint).to(device).eval()
+    cfg = ckpt["config"]
+    bins = int(ckpt["arch"]["num_bins"])
+    count = input_count(cfg, num_events)
+    data = MvsecData(data_file, "left").open()
+    try:
+        big_h, big_w = data.sensor_size
+        cam, baseline, calib_source = _checkpoint_cameras(ckpt, calib)
+        cam.check_sensor_size((big_h, big_w))
+        ch, cw = int(cfg["crop"][0]), int(cfg["crop"][1])
+        if region == "crop" and (ch > big_h or cw > big_w):
+            raise ValueError(f"the checkpoint's crop {ch} x {cw} (H x W) is larger than the sensor of {data_file}, "
+                             f"{big_h} x {big_w}; use region='full' (--full-sensor)")
+        y0, x0 = (big_h - ch) // 2, (big_w - cw) // 2
+        pad_h, pad_w = -(-big_h // 16) * 16, -(-big_w // 16) * 16
+        intr = torch.tensor([cam.fx, cam.fy, cam.cx, cam.cy], dtype=torch.float64)
+        windows = data.frame_windows(dt, step=frame_step)
+        attrs = {"method": "learned_egodepth", "source_file": str(data_file.resolve()), "camera": "left",
+                 "input_format": "mvsec", "windowing": "frames", "dt_frames": dt, "frame_step": int(frame_step),
+                 "checkpoint": str(Path(checkpoint).resolve()), "checkpoint_step": int(ckpt["step"]),
+                 "network": dict(ckpt["arch"]), "input_num_events": count, "region": region,
+                 "pose_region": [x0, y0, cw, ch] if region == "crop" else [0, 0, big_w, big_h],
+                 "network_input_size": [pad_h, pad_w], "calibration": calib_source, "baseline_m": baseline,
+                 "focal_px": cam.fx, "linear_velocity_unit": "m/s", "depth_unit": "m",
+                 "unit_conversion": "px/s = (u, v) * (B - 1) / (t_N - t_0), (u, v) in px per bin"}
+        specs = {"angular_velocity_rad_per_s": ((3,), np.float64), "linear_velocity": ((3,), np.float64),
+                 "depth_m": ((big_h, big_w), np.float32), "pose_euler_rad": ((3,), np.float64),
+                 "pose_translation_m": ((3,), np.float64), "input_t0_s": ((), np.float64),
+                 "input_t1_s": ((), np.float64), "input_num_events": ((), np.int64)}
+        nan3 = np.full(3, np.nan)
+        with ResultWriter(out, len(windows), (big_h, big_w), attrs, specs) as writer:
+            for k, (t0, t1, e0, e1) in enumerate(tqdm(windows, disable=not progress, desc="predict", unit="window",
+                                                      dynamic_ncols=True)):
+                start = time.perf_counter()
+                flow = np.zeros((2, big_h, big_w), dtype=np.float32)
+                status, ev, (i0, i1) = window_input(data, t0, t1, count)
+                extras = {"angular_velocity_rad_per_s": nan3, "linear_velocity": nan3,
+                          "depth_m": np.full((big_h, big_w), np.nan, np.float32), "pose_euler_rad": nan3,
+                          "pose_translation_m": nan3, "input_t0_s": np.nan, "input_t1_s": np.nan,
+                          "input_num_events": i1 - i0}
+                if ev is not None:
+                    tn0, tn1 = float(ev.t[0]), float(ev.t[-1])
+                    extras["input_t0_s"], extras["input_t1_s"] = tn0, tn1
+                    if status == "ok":
+                        full_vol = _volume(ev, 0, 0, big_h, big_w, pad_h, pad_w, bins, tn0, tn1)
+                        with torch.no_grad():
+                            full = model(full_vol.unsqueeze(0).to(device))
+                            if region == "crop":
+                                pose = model(_volume(ev, x0, y0, ch, cw, ch, cw, bins, tn0, tn1).unsqueeze(0)
+                                             .to(device))["pose"]
+                            else:
+                                pose = full["pose"]
+                            disp = full["disparity"][-1][:, :, :big_h, :big_w].double().cpu()
+                            pose = pose.double().cpu()
+                            uv = flow_from_disparity_pose(disp, pose, intr, baseline, bins)[0].numpy()
+                        flow = (uv * (bins - 1) / (tn1 - tn0)).astype(np.float32)
+                        r_rel, t_rel = pose_to_relative_motion(pose)
+                        span = tn1 - tn0
+                        extras["angular_velocity_rad_per_s"] = rotation_matrix_to_rotvec(r_rel)[0] / span
+                        extras["linear_velocity"] = t_rel[0] / span
+                        extras["depth_m"] = (cam.fx * baseline / disp[0, 0].numpy()).astype(np.float32)
+                        extras["pose_euler_rad"] = pose[0, :3].numpy()
+                        extras["pose_translation_m"] = pose[0, 3:].numpy()
+                writer.write(k, WindowRecord(
+                    t0_s=t0, t1_s=t1, flow_px_per_s=flow, loss_before=np.nan, loss_after=np.nan,
+                    seconds=time.perf_counter() - start, iterations=0, num_events=e1 - e0, status=status,
+                    event_i0=e0, event_i1=e1, extras=extras))
+    finally:
+        data.close()
+    return out

@@ -1,0 +1,228 @@
+"""Time-synchronised left / right training samples from MVSEC-format files (real MVSEC or the
+simulator's, which writes both cameras), for the egomotion + depth network.
+
+A sample is defined on the **left** camera exactly as :class:`learned.dataset.EventWindowDataset` does
+(N consecutive left events, the same indexing, seeded random start and crop per ``[seed, epoch,
+index]``; that class's :meth:`~learned.dataset.EventWindowDataset.locate` is reused). Its time span
+``[t0, t1]`` (first and last of the N left events) selects the right events with ``t0 <= t <= t1``;
+both cameras' events are cropped by the **same** window (rectified cameras share the pixel grid),
+both volumes span ``[t0, t1]`` and both use ``tau = (t - t0) / (t1 - t0)``.
+
+Coordinates must be **rectified**: the simulator's events already are (identity rectification);
+real MVSEC events are rectified by the ``rectify`` callables (``{"left": f, "right": g}``, each
+``Events -> Events``, e.g. :func:`eval.calibration.rectify_events` with the scene's maps bound).
+
+A sample: ``{"left": camera sample, "right": camera sample, "intrinsics_left", "intrinsics_right"
+(4,) float64 (fx, fy, cx, cy) of the crop, "baseline_m", "cx_offset_px" (cx_left - cx_right)}``, a
+camera sample holding the keys of an :class:`~learned.dataset.EventWindowDataset` sample.
+:func:`collate_stereo_windows` batches them (:func:`learned.dataset.collate_event_windows` per camera).
+
+Checks (errors name the file and the key): the right camera absent (group ``davis/right``) or without
+events; the two cameras' event streams covering different times (first or last event more than
+``max_time_offset_s`` apart: not synchronised, or files of different lengths); sensors of different
+sizes; a right camera without a positive baseline.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from cmax.camera import PinholeCamera
+from cmax.mvsec import MvsecData, MvsecFormatError
+
+from .dataset import EventWindowDataset, collate_event_windows
+from .egodepth_geometry import crop_intrinsics
+from .volume import event_volume
+
+__all__ = ["StereoEventWindowDataset", "check_stereo_file", "collate_stereo_windows"]
+
+
+def _end_times(data: MvsecData) -> tuple[float, float]:
+    n = data.num_events
+    return float(data.events_array(0, 1)[0, 2]), float(data.events_array(n - 1, n)[0, 2])
+
+
+def check_stereo_file(left_path: str | os.PathLike, right_path: str | os.PathLike | None = None,
+                      max_time_offset_s: float = 0.1) -> tuple[tuple[int, int], int, int]:
+    """Check that ``left_path``'s left camera and ``right_path``'s (default the same file) right camera
+    form a synchronised pair; returns ``(sensor size (H, W), left events, right events)``.
+
+    Raises:
+        cmax.mvsec.MvsecFormatError: a camera absent or without events, different sensor sizes, or event
+            streams whose first / last times differ by more than ``max_time_offset_s``.
+    """
+    left_path = Path(left_path)
+    right_path = left_path if right_path is None else Path(right_path)
+    left = MvsecData(left_path, "left")
+    right = MvsecData(right_path, "right")
+    try:
+        nl = left.num_events
+        nr = right.num_events  # raises, naming the file, when davis/right is absent
+        if nl < 1:
+            raise MvsecFormatError(f"{left_path}: davis/left/events: no events")
+        if nr < 1:
+            raise MvsecFormatError(f"{right_path}: davis/right/events: no events (a stereo sample needs the right "
+                                   "camera's events; outdoor_day-like files without right data cannot be used)")
+        if left.sensor_size != right.sensor_size:
+            raise MvsecFormatError(f"{right_path}: davis/right: sensor {right.sensor_size} (H, W) differs from the "
+                                   f"left camera's {left.sensor_size} in {left_path}")
+        (l0, l1), (r0, r1) = _end_times(left), _end_times(right)
+        if abs(l0 - r0) > max_time_offset_s or abs(l1 - r1) > max_time_offset_s:
+            raise MvsecFormatError(
+                f"{right_path}: davis/right/events: span [{r0:.6f}, {r1:.6f}] s ({r1 - r0:.3f} s), but "
+                f"{left_path}: davis/left/events span [{l0:.6f}, {l1:.6f}] s ({l1 - l0:.3f} s): the cameras are "
+                f"not time-synchronised (first / last events more than {max_time_offset_s} s apart)")
+        return left.sensor_size, nl, nr
+    finally:
+        left.close()
+        right.close()
+
+
+class StereoEventWindowDataset(Dataset):
+    """Left / right samples (see the module docstring).
+
+    Args:
+        files: ``*_data.hdf5`` path(s) holding the left camera (and, by default, the right one).
+        left_camera, right_camera: the rectified cameras (:class:`cmax.camera.PinholeCamera`; the right one
+            with ``baseline_m`` > 0, e.g. ``PinholeCamera.from_calibration`` of the camchain's cam1).
+        num_events, crop, num_bins, seed, random_crop, random_start: as
+            :class:`learned.dataset.EventWindowDataset` (samples are drawn on the left camera).
+        right_files: the files holding the right camera, one per file (default: the same files).
+        rectify: optional ``{"left": f, "right": g}`` rectifying callables ``Events -> Events``.
+        max_time_offset_s: tolerance of the synchronisation check (:func:`check_stereo_file`).
+    """
+
+    def __init__(self, files: str | os.PathLike | Sequence[str | os.PathLike], left_camera: PinholeCamera,
+                 right_camera: PinholeCamera, num_events: int = 30000, crop: tuple[int, int] = (256, 256),
+                 num_bins: int = 9, seed: int = 0, random_crop: bool = False, random_start: bool = False,
+                 right_files: Sequence[str | os.PathLike] | None = None,
+                 rectify: Mapping[str, Callable] | None = None, max_time_offset_s: float = 0.1) -> None:
+        if isinstance(files, (str, os.PathLike)):
+            files = [files]
+        files = [Path(f) for f in files]
+        right = files if right_files is None else [Path(f) for f in right_files]
+        if len(right) != len(files):
+            raise ValueError(f"right_files has {len(right)} entries for {len(files)} files")
+        for cam, name in ((left_camera, "left_camera"), (right_camera, "right_camera")):
+            if not isinstance(cam, PinholeCamera):
+                raise TypeError(f"{name} must be a cmax.camera.PinholeCamera, got {type(cam).__name__}")
+        if not right_camera.baseline_m > 0:
+            raise ValueError(f"right_camera.baseline_m must be > 0 (the stereo baseline), got "
+                             f"{right_camera.baseline_m}")
+        if rectify is not None and set(rectify) != {"left", "right"}:
+            raise ValueError(f"rectify must map 'left' and 'right' to callables, got keys {sorted(rectify)}")
+        for lf, rf in zip(files, right, strict=True):
+            if not lf.exists():
+                raise FileNotFoundError(f"StereoEventWindowDataset: {lf}: no such file")
+            size, _, _ = check_stereo_file(lf, rf, max_time_offset_s)
+            left_camera.check_sensor_size(size)
+            right_camera.check_sensor_size(size)
+        self.left = EventWindowDataset(files, num_events=num_events, crop=crop, num_bins=num_bins, seed=seed,
+                                       camera="left", random_crop=random_crop, random_start=random_start)
+        self.files, self.right_files = files, right
+        self.left_camera, self.right_camera = left_camera, right_camera
+        self.rectify = None if rectify is None else dict(rectify)
+        self._readers: dict[tuple[str, int], MvsecData] = {}
+        self._pid = None
+
+    def __len__(self) -> int:
+        return len(self.left)
+
+    @property
+    def num_bins(self) -> int:
+        return self.left.num_bins
+
+    @property
+    def crop(self) -> tuple[int, int]:
+        return self.left.crop
+
+    def set_epoch(self, epoch: int) -> None:
+        """Use ``epoch`` in the per-sample draws."""
+        self.left.set_epoch(epoch)
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_readers"] = {}
+        state["_pid"] = None
+        return state
+
+    def _reader(self, camera: str, f: int) -> MvsecData:
+        pid = os.getpid()
+        if self._pid != pid:
+            self._readers = {}
+            self._pid = pid
+        key = (camera, f)
+        r = self._readers.get(key)
+        if r is None:
+            path = self.files[f] if camera == "left" else self.right_files[f]
+            r = self._readers[key] = MvsecData(path, camera)
+        return r
+
+    def _camera_sample(self, camera: str, ev, t0: float, t1: float, origin: tuple[int, int], f: int,
+                       start: int) -> dict:
+        if self.rectify is not None:
+            ev = self.rectify[camera](ev)
+        x0, y0 = origin
+        ch, cw = self.crop
+        xs = ev.x.astype(np.float32) - np.float32(x0)
+        ys = ev.y.astype(np.float32) - np.float32(y0)
+        keep = (xs >= 0) & (xs <= cw - 1) & (ys >= 0) & (ys <= ch - 1)
+        xs, ys, t, p = xs[keep], ys[keep], ev.t[keep], ev.p[keep]
+        x_t, y_t = torch.from_numpy(xs), torch.from_numpy(ys)
+        volume = event_volume(x_t, y_t, torch.from_numpy(t.copy()), torch.from_numpy(p.copy()), self.num_bins, ch,
+                              cw, t0_s=t0, t1_s=t1)
+        tau = torch.from_numpy(((t - t0) / (t1 - t0)).astype(np.float32))
+        return {"volume": volume, "x": x_t, "y": y_t, "tau": tau,
+                "pol": torch.from_numpy((p <= 0).astype(np.int64)), "p": torch.from_numpy(p.copy()), "t0_s": t0,
+                "t1_s": t1, "crop_origin": torch.tensor([x0, y0], dtype=torch.int64), "file_index": f,
+                "start": start}
+
+    def __getitem__(self, index: int) -> dict:
+        f, start, origin = self.left.locate(index)
+        n = self.left.num_events
+        left = self._reader("left", f)
+        ev = left.events(start, start + n)
+        t0, t1 = float(ev.t[0]), float(ev.t[-1])
+        if not t1 > t0:
+            raise ValueError(f"StereoEventWindowDataset: {self.files[f]} davis/left/events [{start}, {start + n}) span "
+                             f"zero time ({t0} s); use more events per sample")
+        right = self._reader("right", f)
+        r0 = right.search_time(t0)
+        r1 = right.search_time(np.nextafter(t1, np.inf))
+        rev = right.events(r0, r1)
+        lc, rc = self.left_camera, self.right_camera
+        return {
+            "left": self._camera_sample("left", ev, t0, t1, origin, f, start),
+            "right": self._camera_sample("right", rev, t0, t1, origin, f, r0),
+            "intrinsics_left": crop_intrinsics(lc.fx, lc.fy, lc.cx, lc.cy, origin)[0],
+            "intrinsics_right": crop_intrinsics(rc.fx, rc.fy, rc.cx, rc.cy, origin)[0],
+            "baseline_m": rc.baseline_m,
+            "cx_offset_px": lc.cx - rc.cx,
+        }
+
+    def __repr__(self) -> str:
+        return (f"StereoEventWindowDataset({len(self.files)} files, {len(self)} samples, num_events="
+                f"{self.left.num_events}, crop={self.crop}, num_bins={self.num_bins}, baseline_m="
+                f"{self.right_camera.baseline_m})")
+
+
+def collate_stereo_windows(samples: Sequence[dict]) -> dict:
+    """Batch of :class:`StereoEventWindowDataset` samples: ``left`` / ``right`` collated by
+    :func:`learned.dataset.collate_event_windows`; ``intrinsics_left`` / ``_right`` (B, 4),
+    ``baseline_m``, ``cx_offset_px`` (B,) float64."""
+    if len(samples) == 0:
+        raise ValueError("collate_stereo_windows needs at least one sample")
+    return {
+        "left": collate_event_windows([s["left"] for s in samples]),
+        "right": collate_event_windows([s["right"] for s in samples]),
+        "intrinsics_left": torch.stack([torch.as_tensor(s["intrinsics_left"]) for s in samples]),
+        "intrinsics_right": torch.stack([torch.as_tensor(s["intrinsics_right"]) for s in samples]),
+        "baseline_m": torch.tensor([float(s["baseline_m"]) for s in samples], dtype=torch.float64),
+        "cx_offset_px": torch.tensor([float(s["cx_offset_px"]) for s in samples], dtype=torch.float64),
+    }

@@ -1,0 +1,284 @@
+"""Unsupervised training of the egomotion + depth network (:class:`learned.egodepth_network.EgoDepthNet`)
+on stereo event windows (Zhu et al. 2019, sec. 3.4).
+
+:func:`train_egodepth` runs the shared training loop of :mod:`learned.train`
+(:func:`learned.train.run_training`: Adam with step decay, seeded epoch order, atomic checkpoints,
+``metrics.csv`` with every loss term, exact resume, the non-finite stop) on
+:func:`learned.egodepth_loss.egodepth_loss` over :class:`learned.stereo_dataset.StereoEventWindowDataset`
+samples. The left and right volumes go through the one network (one forward pass on both, stacked).
+
+Settings: :class:`EgoDepthConfig`, a :class:`learned.train.TrainConfig` with the egodepth fields
+(the stereo calibration ``calib``, the loss weights lambda_2..4 = ``lambda_stereo``,
+``lambda_consistency``, ``lambda_smooth`` = the paper's 1.0, 0.1, 0.2, the census, the network's
+disparity and pose scales). The paper does not state the census window; the default 5 (24 channels)
+costs half of 7 on a CPU.
+
+Checkpoints: format :data:`CHECKPOINT_FORMAT` (``"cmax-egodepth-checkpoint-v1"``), with the training
+cameras (``cameras``: left and right ``fx, fy, cx, cy, baseline_m``) so that prediction can turn
+disparity into metric depth without the calibration; a flow-network checkpoint given here, or this one
+given to the flow network's tools, raises :class:`learned.train.CheckpointError` saying which it is.
+
+Calibration (:func:`load_stereo_cameras`): a Kalibr camchain (``.yaml``, or a folder holding one
+``camchain*.yaml``, as the simulator's ``NAME_calib/``), read by :func:`eval.calibration.read_camchain`
+(imported lazily: ``learned`` runs the network, ``eval`` owns the file formats). Both cameras need
+their rectified ``projection_matrix``; the right one's ``P[0][3] = -f b`` gives the baseline.
+With ``rectify = true`` the events are rectified with the folder's maps (real MVSEC; the simulator's
+events are rectified already).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import partial
+from pathlib import Path
+
+import torch
+
+from cmax.camera import PinholeCamera
+
+from .egodepth_loss import egodepth_loss
+from .egodepth_network import EgoDepthNet
+from .network import WIDTHS
+from .stereo_dataset import StereoEventWindowDataset, collate_stereo_windows
+from .train import CheckpointError, TrainConfig, check_resume, load_checkpoint, model_from_checkpoint, run_training
+
+__all__ = [
+    "CHECKPOINT_FORMAT",
+    "EgoDepthConfig",
+    "build_egodepth_model",
+    "egodepth_model_from_checkpoint",
+    "find_camchain",
+    "load_egodepth_checkpoint",
+    "load_stereo_cameras",
+    "train_egodepth",
+]
+
+CHECKPOINT_FORMAT = "cmax-egodepth-checkpoint-v1"
+
+
+@dataclass
+class EgoDepthConfig(TrainConfig):
+    """:class:`learned.train.TrainConfig` plus the egodepth settings (see the module docstring).
+
+    ``calib``: camchain file or folder (required to train). ``lambda_stereo``, ``lambda_consistency``,
+    ``lambda_smooth``: lambda_2, lambda_3, lambda_4 (the paper: 1.0, 0.1, 0.2). ``census_window``,
+    ``census_beta``, ``charbonnier_eps``, ``stereo_tau_ref``, ``dither_px`` (the events' sub-pixel dither,
+    seeded by ``seed``): :func:`learned.egodepth_loss.egodepth_loss`.
+    ``init_disparity_fraction``, ``rotation_scale``, ``translation_scale``: the network
+    (:class:`learned.egodepth_network.EgoDepthNet`; its disparity scale is the crop width). ``rectify``:
+    rectify events with the calibration folder's maps. ``max_time_offset_s``: the left / right
+    synchronisation tolerance. ``loss_eps`` and ``loss_normalize`` go to the timestamp loss as for the flow
+    network. The flow-only fields must keep their defaults (``camera = "left"``, ``max_flow_px_per_bin``
+    unset, no validation files, no ``random_flip``, ``canvas_margin_px`` or teacher term).
+    """
+
+    calib: str | None = None
+    lambda_smooth: float = 0.2
+    lambda_stereo: float = 1.0
+    lambda_consistency: float = 0.1
+    census_window: int = 5
+    census_beta: float = 0.1
+    charbonnier_eps: float = 1e-3
+    stereo_tau_ref: float = 0.5
+    init_disparity_fraction: float = 0.01
+    rotation_scale: float = 0.01
+    translation_scale: float = 0.1
+    dither_px: float = 1.0
+    rectify: bool = False
+    max_time_offset_s: float = 0.1
+
+    def validate(self) -> None:
+        super().validate()
+
+        def bad(name, why):
+            raise ValueError(f"EgoDepthConfig.{name} = {getattr(self, name)!r}: {why}")
+
+        for name in ("lambda_stereo", "lambda_consistency", "census_beta", "charbonnier_eps", "rotation_scale",
+                     "translation_scale", "max_time_offset_s", "stereo_tau_ref", "init_disparity_fraction",
+                     "dither_px"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                bad(name, "must be a finite number")
+        for name in ("lambda_stereo", "lambda_consistency", "dither_px"):
+            if getattr(self, name) < 0:
+                bad(name, "must be >= 0")
+        for name in ("census_beta", "charbonnier_eps", "rotation_scale", "translation_scale", "max_time_offset_s"):
+            if not getattr(self, name) > 0:
+                bad(name, "must be > 0")
+        if not 0 < self.init_disparity_fraction < 1:
+            bad("init_disparity_fraction", "must be in (0, 1)")
+        w = self.census_window
+        if isinstance(w, bool) or not isinstance(w, int) or w < 3 or w % 2 == 0:
+            bad("census_window", "must be an odd integer >= 3")
+        if self.camera != "left":
+            bad("camera", "the egodepth network trains on both cameras (samples are drawn on the left one)")
+        if self.max_flow_px_per_bin is not None:
+            bad("max_flow_px_per_bin", "is a flow-network setting (omit it)")
+        if getattr(self, "random_flip", False):
+            bad("random_flip", "a mirrored sample is no longer a rectified stereo pair with these intrinsics")
+        if getattr(self, "canvas_margin_px", 0):
+            bad("canvas_margin_px", "is a flow-network setting (omit it)")
+        if getattr(self, "teacher_weight", 0) or getattr(self, "teacher_files", None):
+            bad("teacher_weight", "the teacher term is a flow-network setting (omit teacher_*)")
+        if self.val_data is not None:
+            bad("val_data", "validation during training is a flow-network feature (evaluate checkpoints with "
+                            "cmax predict --model egodepth and cmax evaluate)")
+        if self.calib is not None and not isinstance(self.calib, str):
+            bad("calib", "must be a path (string)")
+        if not isinstance(self.rectify, bool):
+            bad("rectify", "must be true or false")
+
+    def architecture(self) -> dict:
+        return {"model": "egodepth", "num_bins": self.num_bins, "base_channels": WIDTHS[self.width],
+                "num_residual": self.num_residual, "max_disparity_px": float(self.crop[1]),
+                "init_disparity_fraction": self.init_disparity_fraction, "rotation_scale": self.rotation_scale,
+                "translation_scale": self.translation_scale}
+
+
+def build_egodepth_model(arch: dict, seed: int = 0) -> EgoDepthNet:
+    """An :class:`EgoDepthNet` from an architecture dict (:meth:`EgoDepthConfig.architecture`)."""
+    return EgoDepthNet(num_bins=int(arch["num_bins"]), base_channels=int(arch["base_channels"]),
+                       num_residual=int(arch["num_residual"]), max_disparity_px=float(arch["max_disparity_px"]),
+                       init_disparity_fraction=float(arch["init_disparity_fraction"]),
+                       rotation_scale=float(arch["rotation_scale"]),
+                       translation_scale=float(arch["translation_scale"]), seed=int(seed))
+
+
+def load_egodepth_checkpoint(path: str | os.PathLike) -> dict:
+    """Read an egodepth checkpoint (on CPU); :class:`learned.train.CheckpointError` for anything else
+    (a flow-network checkpoint is named as such)."""
+    ckpt = load_checkpoint(path, CHECKPOINT_FORMAT)
+    if "cameras" not in ckpt:
+        raise CheckpointError(f"{path}: checkpoint has no 'cameras'")
+    return ckpt
+
+
+def egodepth_model_from_checkpoint(ckpt: dict, path: str | os.PathLike = "checkpoint") -> EgoDepthNet:
+    """The network of a loaded egodepth checkpoint, weights loaded (a mismatch raises CheckpointError)."""
+    return model_from_checkpoint(ckpt, path, build_egodepth_model)
+
+
+def find_camchain(calib: str | os.PathLike) -> Path:
+    """The camchain YAML of ``calib``: the file itself, or the one ``camchain*.yaml`` (else ``*.yaml``) of
+    a folder. Raises ValueError naming the path."""
+    path = Path(calib)
+    if path.is_dir():
+        found = sorted(path.glob("camchain*.yaml")) or sorted(path.glob("*.yaml"))
+        if len(found) != 1:
+            raise ValueError(f"{path}: expected one camchain*.yaml in the calibration folder, found {len(found)}")
+        return found[0]
+    if not path.is_file():
+        raise ValueError(f"{path}: no such calibration file or folder")
+    return path
+
+
+def load_stereo_cameras(calib: str | os.PathLike) -> tuple[PinholeCamera, PinholeCamera, Path]:
+    """``(left, right, camchain path)``: the rectified cameras of a stereo calibration (the right one with
+    ``baseline_m`` > 0). Raises ``eval.calibration.CalibrationError`` (a ValueError) naming the file and
+    the key for a calibration without rectified projections or without a baseline."""
+    from eval.calibration import CalibrationError, read_camchain
+
+    path = find_camchain(calib)
+    stereo = read_camchain(path)
+    for cam, name in ((stereo.left, "cam0"), (stereo.right, "cam1")):
+        if cam.projection_matrix is None:
+            raise CalibrationError(f"{path}: {name}/projection_matrix: missing key (the rectified projection is "
+                                   "needed for the intrinsics and, on cam1, the stereo baseline -P[0][3] / P[0][0])")
+    p = stereo.right.projection_matrix
+    if not float(p[0, 3]) < 0:
+        raise CalibrationError(f"{path}: cam1/projection_matrix: P[0][3] = {float(p[0, 3])!r} gives no stereo baseline "
+                               "(b = -P[0][3] / P[0][0] must be > 0: the right camera of a rectified pair)")
+    left = PinholeCamera.from_calibration(stereo.left)
+    right = PinholeCamera.from_calibration(stereo.right)
+    if left.sensor_size != right.sensor_size:
+        raise CalibrationError(f"{path}: cam0 and cam1 have different resolutions {left.sensor_size}, "
+                               f"{right.sensor_size}")
+    return left, right, path
+
+
+def _rectifiers(camchain: Path) -> dict:
+    from eval.calibration import CalibrationError, read_rectification_maps, rectify_events
+
+    folder = camchain.parent
+    found = sorted(folder.glob("*_left_x_map.txt"))
+    if len(found) != 1:
+        raise CalibrationError(f"{folder}: rectify = true needs one <scene>_left_x_map.txt in the calibration "
+                               f"folder, found {len(found)}")
+    scene = found[0].name[: -len("_left_x_map.txt")]
+    maps = read_rectification_maps(folder, scene)
+    if maps.right_x is None:
+        raise CalibrationError(f"{folder}: {scene}_right_x_map.txt: missing (rectify = true needs both cameras' maps)")
+    return {"left": partial(rectify_events, map_x=maps.left_x, map_y=maps.left_y),
+            "right": partial(rectify_events, map_x=maps.right_x, map_y=maps.right_y)}
+
+
+def _camera_dict(cam: PinholeCamera) -> dict:
+    return {"fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy, "baseline_m": cam.baseline_m,
+            "sensor_size": list(cam.sensor_size)}
+
+
+def _to_device(batch, device):
+    if isinstance(batch, torch.Tensor):
+        return batch.to(device)
+    if isinstance(batch, dict):
+        return {k: _to_device(v, device) for k, v in batch.items()}
+    return batch
+
+
+def train_egodepth(config: EgoDepthConfig, data_files: str | os.PathLike | Sequence[str | os.PathLike],
+                   run_dir: str | os.PathLike, resume: bool = False, progress: bool = True) -> dict:
+    """Train (or with ``resume=True`` continue training) the egomotion + depth network.
+
+    Args: as :func:`learned.train.train`; ``data_files`` hold both cameras (MVSEC layout).
+
+    Returns: the summary of :func:`learned.train.train` (``validation`` empty).
+
+    Raises:
+        ValueError: no ``config.calib``; a calibration without baseline (naming the file and key);
+            unsynchronised or missing right-camera data (naming the file and key).
+        FileExistsError / CheckpointError / TrainingError: as :func:`learned.train.train` (a flow-network
+            checkpoint in ``run_dir`` is refused by name).
+    """
+    if not isinstance(config, EgoDepthConfig):
+        raise TypeError(f"config must be an EgoDepthConfig, got {type(config).__name__}")
+    config.validate()
+    if config.calib is None:
+        raise ValueError("EgoDepthConfig.calib: the stereo calibration (camchain .yaml or its folder) is required "
+                         "(cmax train --model egodepth --calib DIR)")
+    run_dir = Path(run_dir)
+    arch = config.architecture()
+    ckpt = check_resume(run_dir, resume, arch, config, CHECKPOINT_FORMAT)
+    left_cam, right_cam, camchain = load_stereo_cameras(config.calib)
+    rectify = _rectifiers(camchain) if config.rectify else None
+    device = torch.device(config.device)
+    dataset = StereoEventWindowDataset(data_files, left_cam, right_cam, num_events=config.num_events,
+                                       crop=config.crop, num_bins=config.num_bins, seed=config.seed,
+                                       random_crop=config.random_crop, random_start=config.random_start,
+                                       rectify=rectify, max_time_offset_s=config.max_time_offset_s)
+    model = build_egodepth_model(arch, seed=config.seed).to(device)
+
+    def step_terms(batch: dict) -> dict:
+        batch = _to_device(batch, device)
+        n = batch["left"]["volume"].shape[0]
+        out = model(torch.cat([batch["left"]["volume"], batch["right"]["volume"]], 0))
+        out_left = {"disparity": [d[:n] for d in out["disparity"]], "pose": out["pose"][:n]}
+        out_right = {"disparity": [d[n:] for d in out["disparity"]], "pose": out["pose"][n:]}
+        return _loss_fn(out_left, out_right, batch, config)
+
+    cameras = {"left": _camera_dict(left_cam), "right": _camera_dict(right_cam), "calib": str(camchain.resolve())}
+    return run_training(config, run_dir, ckpt, model, dataset, collate_stereo_windows, step_terms, CHECKPOINT_FORMAT,
+                        arch, progress=progress, extra_state={"cameras": cameras})
+
+
+def _loss_fn(out_left, out_right, batch, config: EgoDepthConfig) -> dict:
+    """The training loss of a batch (a module-level hook, so tests can inject a bad batch)."""
+    return egodepth_loss(out_left, out_right, batch, config.num_bins, lambda_stereo=config.lambda_stereo,
+                         lambda_consistency=config.lambda_consistency, lambda_smooth=config.lambda_smooth,
+                         census_window=config.census_window, census_beta=config.census_beta,
+                         charbonnier_eps=config.charbonnier_eps, smooth_eps=config.smooth_eps,
+                         stereo_tau_ref=config.stereo_tau_ref, dither_px=config.dither_px,
+                         dither_seed=config.seed, eps=config.loss_eps, normalize=config.loss_normalize,
+                         backend=config.backend)

@@ -1,0 +1,324 @@
+"""``cmax demo``: the main job end to end, the CMax solvers and the network side by side.
+
+On the embedded default (no download), for each demo sequence (a small simulated ``indoor_flying`` and
+``outdoor_driving`` sequence, MVSEC layout with exact ground truth, simulated once and then reused from
+``OUT/cache/``):
+
+1. ``cmax solve`` per-patch flow on the frame windows, dt = 1 (on the 15,000 events centred on each
+   window, ``--min-window-events``) and dt = 4;
+2. ``cmax solve --method egomotion`` (angular and linear velocity, per-patch depth), dt = 4;
+3. ``cmax predict`` the flow network (the checkpoint kept in the repository, trained by ``cmax train``:
+   see ``learned/checkpoints/README.md``), dt = 1 and dt = 4;
+4. ``cmax evaluate`` every result file against the ground truth (standard protocol), and a zero-flow
+   result of the same windows as the reference row, then the tables
+   (flow dt = 1 and dt = 4: AEE and % outlier; egomotion: ARPE / ARRE) printed and written as
+   ``OUT/tables.md`` and ``OUT/tables.tex``, and a side-by-side flow figure per sequence
+   (``OUT/figures/``);
+5. ``cmax solve`` on the bundled real DAVIS 346 recording (no ground truth): the loss reduction and a
+   figure of the images of warped events before / after.
+
+Every step is one ``cmax`` subcommand run in-process (:func:`scripts.cli.main`), so the tables are what
+``cmax evaluate`` computes. ``--quick`` runs shorter sequences (1 s and 0.8 s instead of 4 s and 3 s;
+on 2 cores about 1 minute instead of 3.5). ``--mvsec DIR`` runs steps 1-4 on a real MVSEC folder
+instead (``outdoor_day1``, ``indoor_flying1``-``3``: ``<seq>_data.hdf5``, ``<seq>_gt.hdf5`` and the
+calibration folder ``<scene>_calib/`` or ``<seq>_calib/`` holding ``camchain-*.yaml`` for the egomotion
+solver), with a message naming whatever is missing.
+
+Results go under ``OUT/runs/<seq>/`` (result files) and ``OUT/eval/<seq>/<method>_dt<k>/`` (``metrics.json``
+and figures). A rerun recomputes them from the cached sequences; the solvers, the network and the
+evaluation are deterministic, so the numbers are identical.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+__all__ = ["DEMO_SEQUENCES", "MVSEC_SEQUENCES", "DemoError", "DemoSequence", "default_checkpoint", "run_demo"]
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+REAL_RECORDING = REPO_ROOT / "tests" / "data" / "davis346_sample.npz"
+CACHE_FORMAT = 1
+
+METHOD_PATCH = "CMax patch flow"
+METHOD_EGO = "CMax egomotion"
+METHOD_NET = "network (EV-FlowNet quarter)"
+METHOD_ZERO = "zero flow (reference)"
+
+
+class DemoError(ValueError):
+    """The demo cannot run (missing input, a failed step); the message names the problem."""
+
+
+@dataclass(frozen=True)
+class DemoSequence:
+    """A simulated demo sequence: ``cmax simulate SCENE --seed SEED --duration DURATION_S --name NAME``
+    (``--camera-scale`` when not 1)."""
+
+    scene: str
+    seed: int
+    duration_s: float
+    name: str
+    camera_scale: float = 1.0
+
+
+DEMO_SEQUENCES = {
+    "full": (DemoSequence("indoor_flying", 1, 4.0, "sim_indoor_flying"),
+             DemoSequence("outdoor_driving", 1, 3.0, "sim_outdoor_driving")),
+    "quick": (DemoSequence("indoor_flying", 1, 1.0, "sim_indoor_flying"),
+              DemoSequence("outdoor_driving", 1, 0.8, "sim_outdoor_driving")),
+}
+"""The embedded default: the sequences of the full demo and of ``--quick``."""
+
+MVSEC_SEQUENCES = ("outdoor_day1", "indoor_flying1", "indoor_flying2", "indoor_flying3")
+"""The sequences ``--mvsec`` evaluates (those of the paper's flow table)."""
+
+
+def default_checkpoint() -> Path:
+    """The flow-network checkpoint kept in the repository (``learned/checkpoints/``)."""
+    import learned
+
+    return Path(learned.__file__).resolve().parent / "checkpoints" / "flownet_quarter_sim.pt"
+
+
+def _say(message: str) -> None:
+    print(message, flush=True)
+
+
+def _cmax(args: list[str], what: str) -> None:
+    """Run one ``cmax`` subcommand in-process; a non-zero exit status raises :class:`DemoError`."""
+    from scripts.cli import main
+
+    _say("$ cmax " + " ".join(args))
+    rc = main(args)
+    if rc != 0:
+        raise DemoError(f"{what} failed (cmax {args[0]} exited with status {rc}; its message is above)")
+
+
+def _cached_sequence(seq: DemoSequence, cache: Path, progress: bool) -> dict:
+    """Paths of ``seq``'s simulated files under ``cache``, simulating it first unless a matching copy
+    exists (its ``manifest.json`` records the simulation's parameters). Written to a temporary folder
+    and renamed, so an interrupted simulation leaves no half-written cache."""
+    folder = cache / seq.name
+    want = {"format": CACHE_FORMAT, **asdict(seq)}
+    paths = {"data": folder / f"{seq.name}_data.hdf5", "gt": folder / f"{seq.name}_gt.hdf5",
+             "calib": folder / f"{seq.name}_calib"}
+    manifest = folder / "manifest.json"
+    if manifest.is_file() and all(p.exists() for p in paths.values()):
+        try:
+            if json.loads(manifest.read_text(encoding="utf-8")) == want:
+                _say(f"  {seq.name}: reusing the cached simulation in {folder}")
+                return paths
+        except (OSError, json.JSONDecodeError):
+            pass  # unreadable manifest: simulate again
+    tmp = cache / f".tmp-{seq.name}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    args = ["simulate", seq.scene, "--out", str(tmp), "--name", seq.name, "--seed", str(seq.seed),
+            "--duration", f"{seq.duration_s:g}"] + ([] if progress else ["--no-progress"])
+    if seq.camera_scale != 1.0:
+        args += ["--camera-scale", f"{seq.camera_scale:g}"]
+    _cmax(args, f"simulating {seq.name}")
+    (tmp / "manifest.json").write_text(json.dumps(want, indent=2) + "\n", encoding="utf-8")
+    shutil.rmtree(folder, ignore_errors=True)
+    tmp.rename(folder)
+    return paths
+
+
+def _mvsec_inputs(root: Path) -> list[tuple[str, dict]]:
+    """The MVSEC sequences present under ``root`` with their files; DemoError naming what is missing
+    when none is complete, a note for each incomplete one."""
+    if not root.is_dir():
+        raise DemoError(f"--mvsec {root}: no such folder")
+    found, missing = [], []
+    for name in MVSEC_SEQUENCES:
+        scene = re.sub(r"\d+$", "", name)
+        paths = {"data": root / f"{name}_data.hdf5", "gt": root / f"{name}_gt.hdf5"}
+        calib = [root / f"{scene}_calib", root / f"{name}_calib"]
+        paths["calib"] = next((c for c in calib if c.is_dir()), None)
+        lacking = [str(p.name) for k, p in paths.items() if k != "calib" and not p.is_file()]
+        if lacking:
+            missing.append(f"{name} (missing {', '.join(lacking)})")
+            continue
+        if paths["calib"] is None:
+            _say(f"cmax demo: note: {name}: no calibration folder ({calib[0].name}/ or {calib[1].name}/ with "
+                 "camchain-*.yaml); the egomotion solver is skipped for it")
+        found.append((name, paths))
+    if missing and found:
+        _say("cmax demo: note: skipping " + "; ".join(missing))
+    if not found:
+        raise DemoError(f"--mvsec {root}: none of {', '.join(MVSEC_SEQUENCES)} is complete: " + "; ".join(missing)
+                        + " (each needs <seq>_data.hdf5 and <seq>_gt.hdf5; see ../shared/MVSEC.md)")
+    return found
+
+
+def _zero_result(like: Path, out: Path) -> Path:
+    """A result file of zero flow on the windows of the result file ``like`` (the reference row: what
+    a method that does nothing scores)."""
+    import numpy as np
+
+    from cmax.result_file import ResultWriter, WindowRecord, read_result
+
+    src = read_result(like, load_flow=False)
+    zero = np.zeros((2, *src.sensor_size), dtype=np.float32)
+    attrs = {k: v for k, v in src.attrs.items() if k in ("source_file", "camera", "input_format", "windowing",
+                                                          "dt_frames", "frame_step")}
+    attrs["method"] = "zero_flow"
+    with ResultWriter(out, len(src), src.sensor_size, attrs) as writer:
+        for k in range(len(src)):
+            i0 = -1 if src.event_i0 is None else int(src.event_i0[k])
+            i1 = -1 if src.event_i1 is None else int(src.event_i1[k])
+            writer.write(k, WindowRecord(t0_s=float(src.t0_s[k]), t1_s=float(src.t1_s[k]), flow_px_per_s=zero,
+                                         loss_before=float("nan"), loss_after=float("nan"), seconds=0.0,
+                                         iterations=0, num_events=int(src.num_events[k]), status="ok",
+                                         event_i0=i0, event_i1=i1))
+    return out
+
+
+def _evaluate(name: str, paths: dict, pred: Path, dt: int, method: str, folder: Path, progress: bool,
+              all_windows: bool, figures: int) -> None:
+    args = ["evaluate", "--data", str(paths["data"]), "--gt", str(paths["gt"]), "--pred", str(pred), "--dt", str(dt),
+            "--out", str(folder), "--method", method, "--sequence", name, "--figures", str(figures)]
+    args += ([] if progress else ["--no-progress"]) + (["--all-windows"] if all_windows else [])
+    shutil.rmtree(folder, ignore_errors=True)
+    _cmax(args, f"evaluating {method} on {name}, dt = {dt}")
+
+
+def _run_sequence(name: str, paths: dict, out: Path, checkpoint: Path, jobs: int, progress: bool,
+                  all_windows: bool, figures: int) -> dict:
+    """Solve, predict and evaluate one sequence; returns the result files by (method, dt)."""
+    runs = out / "runs" / name
+    runs.mkdir(parents=True, exist_ok=True)
+    quiet = [] if progress else ["--no-progress"]
+    data = str(paths["data"])
+    results = {}
+    for dt in (1, 4):
+        pred = runs / f"patch_dt{dt}.h5"
+        extra = ["--min-window-events", "15000"] if dt == 1 else []
+        _cmax(["solve", data, "--dt", str(dt), "--jobs", str(jobs), "--out", str(pred), "--overwrite", *extra, *quiet],
+              f"the patch-flow solver on {name}, dt = {dt}")
+        results[(METHOD_PATCH, dt)] = pred
+        results[(METHOD_ZERO, dt)] = _zero_result(pred, runs / f"zero_dt{dt}.h5")
+    if paths.get("calib") is not None:
+        pred = runs / "egomotion_dt4.h5"
+        _cmax(["solve", data, "--dt", "4", "--method", "egomotion", "--calib", str(paths["calib"]), "--jobs",
+               str(jobs), "--out", str(pred), "--overwrite", *quiet], f"the egomotion solver on {name}")
+        results[(METHOD_EGO, 4)] = pred
+    for dt in (1, 4):
+        pred = runs / f"network_dt{dt}.h5"
+        pred.unlink(missing_ok=True)
+        count = "15000" if dt == 1 else "30000"
+        _cmax(["predict", "--checkpoint", str(checkpoint), "--data", data, "--dt", str(dt), "--out", str(pred),
+               "--num-events", count, "--full-sensor", *quiet], f"the network on {name}, dt = {dt}")
+        results[(METHOD_NET, dt)] = pred
+    for (method, dt), pred in results.items():
+        slug = {METHOD_ZERO: "0_zero", METHOD_PATCH: "1_patch", METHOD_EGO: "2_egomotion",
+                METHOD_NET: "3_network"}[method]  # the tables' row order
+        _evaluate(name, paths, pred, dt, method, out / "eval" / name / f"{slug}_dt{dt}", progress, all_windows,
+                  figures)
+    return results
+
+
+def _tables(out: Path, names: list[str]) -> str:
+    from eval.tables import egomotion_table, flow_table, load_results, write_text_atomic
+
+    res = load_results([out / "eval"])
+    parts = {fmt: [flow_table(res.flow, fmt, sequences=tuple(names))] for fmt in ("markdown", "latex")}
+    if res.egomotion:
+        for fmt in parts:
+            parts[fmt].append(egomotion_table(res.egomotion, fmt, sequences=tuple(names)))
+    text = {fmt: "\n".join(p) for fmt, p in parts.items()}
+    write_text_atomic(out / "tables.md", text["markdown"])
+    write_text_atomic(out / "tables.tex", text["latex"])
+    return text["markdown"]
+
+
+def _comparison_figures(out: Path, name: str, paths: dict, results: dict) -> list[Path]:
+    """One figure per dt: events, GT and each method's flow on the sequence's middle evaluated window."""
+    from eval.figures_compare import save_comparison_figure
+
+    written = []
+    for dt in (1, 4):
+        preds = {m: p for (m, d), p in results.items() if d == dt and m != METHOD_ZERO}
+        if not preds:
+            continue
+        path = out / "figures" / f"{name}_dt{dt}_comparison.png"
+        written.append(save_comparison_figure(path, paths["data"], paths["gt"], preds,
+                                              title=f"{name}, dt = {dt} frame{'s' if dt > 1 else ''}"))
+    return written
+
+
+def _real_recording(out: Path, jobs: int, progress: bool) -> None:
+    if not REAL_RECORDING.is_file():
+        _say(f"cmax demo: note: the bundled recording {REAL_RECORDING} is not in this installation; skipped")
+        return
+    _cmax(["solve", str(REAL_RECORDING), "--sensor-size", "260", "346", "--window-ms", "30", "--jobs", str(jobs),
+           "--out", str(out / "davis346_flow.h5"), "--overwrite", "--figure", str(out / "davis346_before_after.png")]
+          + ([] if progress else ["--no-progress"]), "the patch-flow solver on the real DAVIS 346 recording")
+
+
+def run_demo(out: str | Path = "demo_out", *, quick: bool = False, mvsec: str | Path | None = None,
+             checkpoint: str | Path | None = None, jobs: int = 2, progress: bool = True,
+             all_windows: bool = False, real: bool = True, figures: int = 1,
+             sequences: tuple[DemoSequence, ...] | None = None) -> dict:
+    """Run the demo (see the module docstring); returns ``{"tables": markdown text, "sequences": [...],
+    "out": folder, "seconds": wall time}``.
+
+    Args:
+        out: output folder (cache, runs, evaluations, tables, figures).
+        quick: the short sequences of :data:`DEMO_SEQUENCES` ``["quick"]``.
+        mvsec: a folder with real MVSEC files instead of the simulated default.
+        checkpoint: the flow network (default :func:`default_checkpoint`).
+        jobs: worker processes of the solvers. progress: progress bars.
+        all_windows: score every window, not only MVSEC's evaluated sections (for MVSEC-named files
+            shorter than the real ones). real: also run the bundled real recording.
+        figures: example figures per ``cmax evaluate`` run.
+        sequences: simulated sequences instead of :data:`DEMO_SEQUENCES` (cached under
+            ``OUT/cache/custom``).
+    """
+    start = time.perf_counter()
+    out = Path(out)
+    checkpoint = Path(checkpoint) if checkpoint is not None else default_checkpoint()
+    if not checkpoint.is_file():
+        raise DemoError(f"the network checkpoint {checkpoint} does not exist (pass --checkpoint, or train one "
+                        "with cmax train: learned/checkpoints/README.md)")
+    if jobs < 1:
+        raise DemoError(f"jobs must be >= 1, got {jobs}")
+    out.mkdir(parents=True, exist_ok=True)
+    if mvsec is not None:
+        inputs = _mvsec_inputs(Path(mvsec))
+    else:
+        plan = "custom" if sequences is not None else "quick" if quick else "full"
+        seqs = tuple(sequences) if sequences is not None else DEMO_SEQUENCES[plan]
+        if not seqs or len({s.name for s in seqs}) != len(seqs):
+            raise DemoError(f"sequences must be non-empty with distinct names, got {[s.name for s in seqs]}")
+        cache = out / "cache" / plan
+        cache.mkdir(parents=True, exist_ok=True)
+        _say(f"cmax demo ({plan}): simulated sequences in {cache}")
+        inputs = [(seq.name, _cached_sequence(seq, cache, progress)) for seq in seqs]
+    shutil.rmtree(out / "eval", ignore_errors=True)  # the tables hold exactly this run's evaluations
+    figures_written = []
+    for name, paths in inputs:
+        _say(f"cmax demo: {name}")
+        results = _run_sequence(name, paths, out, checkpoint, jobs, progress, all_windows, figures)
+        figures_written += _comparison_figures(out, name, paths, results)
+    if real and mvsec is None:
+        _real_recording(out, jobs, progress)
+    table = _tables(out, [name for name, _ in inputs])
+    seconds = time.perf_counter() - start
+    _say("\n" + table)
+    _say(f"cmax demo: tables -> {out / 'tables.md'}, {out / 'tables.tex'}")
+    for f in figures_written:
+        _say(f"  figure -> {f}")
+    _say(f"cmax demo: done in {seconds:.0f} s")
+    return {"tables": table, "sequences": [name for name, _ in inputs], "out": out, "seconds": seconds}
+
+
+if __name__ == "__main__":  # pragma: no cover - use `cmax demo`
+    from scripts.cli import main as _main
+
+    sys.exit(_main(["demo", *sys.argv[1:]]))

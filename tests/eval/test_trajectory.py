@@ -1,0 +1,70 @@
+"""eval.trajectory: chaining window poses reproduces the GT trajectory from GT velocities (metric, and GT
+scale from a wrongly scaled translation), restarts after a flagged window, and the comparison figure
+(GT, classical, network) is written."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from cmax.mvsec import MvsecData
+from cmax.result_file import ResultWriter, WindowRecord
+from eval.metrics import pose_at, relative_pose
+from eval.mvsec_gt import MvsecGT
+from eval.trajectory import compare_trajectories, trajectory_from_result
+from tests.learned._egodepth_data import small_stereo_sequence
+
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.fixture(scope="module")
+def seq(tmp_path_factory):
+    return small_stereo_sequence(tmp_path_factory.mktemp("sim"))
+
+
+def _gt_result(seq, path, v_scale=1.0, flag=(), w_noise=0.0, keys=("angular_velocity_rad_per_s", "linear_velocity")):
+    with MvsecData(seq["data"], "left") as d:
+        windows, size = d.frame_windows(1), d.sensor_size
+    gt = MvsecGT(seq["gt"])
+    pts, poses = gt.pose_ts, gt.poses()
+    rng = np.random.default_rng(0)
+    specs = {k: ((3,), np.float64) for k in keys}
+    with ResultWriter(path, len(windows), size, {"method": "test"}, specs) as w:
+        for k, (t0, t1, e0, e1) in enumerate(windows):
+            rel = relative_pose(pose_at(pts, poses, t0), pose_at(pts, poses, t1))
+            extras = {"angular_velocity_rad_per_s": Rotation.from_matrix(rel[:3, :3]).as_rotvec() / (t1 - t0)
+                      + w_noise * rng.normal(size=3), "linear_velocity": v_scale * rel[:3, 3] / (t1 - t0)}
+            w.write(k, WindowRecord(t0, t1, np.zeros((2, *size), np.float32), np.nan, np.nan, 0.0, 0, e1 - e0,
+                                    "error: test" if k in flag else "ok", e0, e1,
+                                    {key: extras[key] for key in keys}))
+    return path
+
+
+def test_gt_velocities_give_the_gt_trajectory(seq, tmp_path):
+    gt_xyz, est_xyz, ts = trajectory_from_result(_gt_result(seq, tmp_path / "a.h5"), seq["gt"], "metric")
+    assert gt_xyz.shape[0] >= 8 and np.ptp(gt_xyz[:, 0]) > 1.0  # the car drives
+    np.testing.assert_allclose(est_xyz, gt_xyz, atol=1e-9)
+    scaled = _gt_result(seq, tmp_path / "b.h5", v_scale=3.0)
+    _, metric, _ = trajectory_from_result(scaled, seq["gt"], "metric")
+    assert np.abs(metric - gt_xyz).max() > 1.0
+    _, gt_scaled, _ = trajectory_from_result(scaled, seq["gt"], "gt")
+    np.testing.assert_allclose(gt_scaled, gt_xyz, atol=1e-9)
+    # a flagged window breaks the chain: it restarts from the GT pose
+    g2, e2, t2 = trajectory_from_result(_gt_result(seq, tmp_path / "c.h5", v_scale=2.0, flag=(3,)), seq["gt"])
+    assert len(t2) == len(ts)  # windows 0-2, then a restart point, then 4..
+    restart = np.flatnonzero(np.isclose(t2, ts[4]))[0]
+    np.testing.assert_allclose(e2[restart], g2[restart], atol=1e-12)
+    with pytest.raises(ValueError, match=r"d.h5: linear_velocity: missing key"):
+        trajectory_from_result(_gt_result(seq, tmp_path / "d.h5", keys=("angular_velocity_rad_per_s",)), seq["gt"])
+    with pytest.raises(ValueError, match="scale must be one of"):
+        trajectory_from_result(tmp_path / "a.h5", seq["gt"], "meters")
+
+
+def test_comparison_figure_is_written(seq, tmp_path):
+    classical = _gt_result(seq, tmp_path / "classical.h5", v_scale=0.5, w_noise=0.05)
+    network = _gt_result(seq, tmp_path / "network.h5", v_scale=1.2, w_noise=0.02)
+    out = compare_trajectories(seq["gt"], {"classical (GT scale)": (classical, "gt"), "network": network},
+                               tmp_path / "fig" / "trajectory.png", title="test")
+    assert out.read_bytes()[:8] == PNG and out.stat().st_size > 10_000
+    assert sorted(p.name for p in out.parent.iterdir()) == ["trajectory.png"]  # no temporary left

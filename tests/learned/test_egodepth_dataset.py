@@ -1,0 +1,152 @@
+"""learned.stereo_dataset and the stereo calibration: synchronised left / right samples with one crop,
+and clear errors (naming the file and the key) for a missing right camera, unsynchronised or truncated
+right events, and a calibration without baseline."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from cmax.camera import PinholeCamera
+from cmax.mvsec import MvsecData, MvsecFormatError, write_mvsec_data
+from eval.calibration import CalibrationError, read_camchain, write_camchain
+from learned.stereo_dataset import StereoEventWindowDataset, check_stereo_file, collate_stereo_windows
+from learned.train_egodepth import load_stereo_cameras
+from tests.learned._egodepth_data import CROP, small_stereo_sequence
+
+
+@pytest.fixture(scope="module")
+def seq(tmp_path_factory):
+    paths = small_stereo_sequence(tmp_path_factory.mktemp("sim"))
+    left, right, _ = load_stereo_cameras(paths["calib_dir"])
+    return paths, left, right
+
+
+def _dataset(seq, **kw):
+    paths, left, right = seq
+    files = kw.pop("files", paths["data"])
+    args = {"num_events": 800, "crop": CROP, "num_bins": 5, "seed": 4} | kw
+    return StereoEventWindowDataset(files, left, right, **args)
+
+
+def test_samples_are_time_synchronised_with_one_crop(seq):
+    paths, left, right = seq
+    ds = _dataset(seq, random_crop=True, random_start=True)
+    s = ds[2]
+    t0, t1 = s["left"]["t0_s"], s["left"]["t1_s"]
+    assert (s["right"]["t0_s"], s["right"]["t1_s"]) == (t0, t1)
+    assert torch.equal(s["left"]["crop_origin"], s["right"]["crop_origin"])
+    x0, y0 = s["left"]["crop_origin"].tolist()
+    # the right sample is exactly the file's right events in [t0, t1] inside the crop
+    with MvsecData(paths["data"], "right") as r:
+        ev = r.events_between_times(t0, np.nextafter(t1, np.inf))
+    keep = (ev.x - x0 >= 0) & (ev.x - x0 <= CROP[1] - 1) & (ev.y - y0 >= 0) & (ev.y - y0 <= CROP[0] - 1)
+    np.testing.assert_array_equal(s["right"]["x"].numpy(), (ev.x[keep] - x0).astype(np.float32))
+    np.testing.assert_allclose(s["right"]["tau"].numpy(), (ev.t[keep] - t0) / (t1 - t0), rtol=1e-6, atol=1e-7)
+    assert s["right"]["x"].shape[0] > 100 and 0 <= s["right"]["tau"].min() and s["right"]["tau"].max() <= 1
+    assert s["right"]["volume"].shape == s["left"]["volume"].shape == (5, *CROP)
+    np.testing.assert_allclose(s["intrinsics_left"].numpy(), [left.fx, left.fy, left.cx - x0, left.cy - y0])
+    assert s["baseline_m"] == pytest.approx(0.0999)
+    # seeded: the same sample again, another seed moves the crop
+    again = _dataset(seq, random_crop=True, random_start=True)[2]
+    assert torch.equal(again["right"]["x"], s["right"]["x"])
+    other = [_dataset(seq, random_crop=True, seed=k)[2]["left"]["crop_origin"].tolist() for k in range(5, 9)]
+    assert any(o != [x0, y0] for o in other)
+    b = collate_stereo_windows([ds[0], ds[1]])
+    assert b["left"]["volume"].shape == (2, 5, *CROP) and b["intrinsics_right"].shape == (2, 4)
+    assert b["right"]["offsets"].tolist()[-1] == b["right"]["x"].shape[0]
+
+
+def _copy_events(src, dst, left_fn=None, right_fn=None, right=True, right_frames=False):
+    cams = {}
+    with MvsecData(src, "left") as a:
+        ev = a.events_array(0, a.num_events)
+        cams["left"] = {"events": left_fn(ev) if left_fn else ev, "sensor_size": a.sensor_size}
+    if right:
+        with MvsecData(src, "right") as b:
+            ev = b.events_array(0, b.num_events)
+            cams["right"] = {"events": right_fn(ev) if right_fn else ev, "sensor_size": b.sensor_size}
+    write_mvsec_data(dst, cams)
+    return dst
+
+
+def test_missing_right_camera_or_events(seq, tmp_path):
+    paths, _, _ = seq
+    only_left = _copy_events(paths["data"], tmp_path / "left_only_data.hdf5", right=False)
+    with pytest.raises(MvsecFormatError, match=r"left_only_data.hdf5: camera 'right' absent .*davis/right"):
+        _dataset(seq, files=only_left)
+    empty = _copy_events(paths["data"], tmp_path / "empty_right_data.hdf5", right_fn=lambda e: e[:0])
+    with pytest.raises(MvsecFormatError, match=r"empty_right_data.hdf5: davis/right/events: no events"):
+        _dataset(seq, files=empty)
+    # like outdoor_day: right events without right frames are fine
+    no_frames = _copy_events(paths["data"], tmp_path / "no_frames_data.hdf5")
+    assert len(_dataset(seq, files=no_frames)) > 0
+
+
+def test_unsynchronised_or_truncated_right_events(seq, tmp_path):
+    paths, _, _ = seq
+
+    def shifted(e):
+        e = e.copy()
+        e[:, 2] += 1.0
+        return e
+
+    late = _copy_events(paths["data"], tmp_path / "late_data.hdf5", right_fn=shifted)
+    with pytest.raises(MvsecFormatError, match=r"late_data.hdf5: davis/right/events: span .* not time-synchronised"):
+        _dataset(seq, files=late)
+    short = _copy_events(paths["data"], tmp_path / "short_data.hdf5", right_fn=lambda e: e[: len(e) // 2])
+    with pytest.raises(MvsecFormatError, match=r"short_data.hdf5: davis/right/events: span .*0\.1\d\d s\)"):
+        check_stereo_file(short)
+    # left and right from separate files: the right file named in the error
+    right_file = _copy_events(paths["data"], tmp_path / "r_data.hdf5", right_fn=shifted)
+    with pytest.raises(MvsecFormatError, match=r"r_data.hdf5: davis/right/events"):
+        _dataset(seq, right_files=[right_file])
+    ok = _dataset(seq, right_files=[paths["data"]])
+    assert len(ok) == len(_dataset(seq))
+
+
+def test_calibration_without_baseline(seq, tmp_path):
+    paths, _, _ = seq
+    st = read_camchain(paths["camchain"])
+    p = st.right.projection_matrix.copy()
+    p[0, 3] = 0.0
+    flat = write_camchain(tmp_path / "camchain-flat.yaml",
+                          dataclasses.replace(st, right=dataclasses.replace(st.right, projection_matrix=p)))
+    with pytest.raises(CalibrationError, match=r"camchain-flat.yaml: cam1/projection_matrix: P\[0\]\[3\] = 0.0"):
+        load_stereo_cameras(flat)
+    bare = write_camchain(tmp_path / "camchain-bare.yaml", dataclasses.replace(
+        st, right=dataclasses.replace(st.right, projection_matrix=None, rectification_matrix=None)))
+    with pytest.raises(CalibrationError, match=r"camchain-bare.yaml: cam1/projection_matrix: missing key"):
+        load_stereo_cameras(bare)
+    with pytest.raises(ValueError, match="no such calibration"):
+        load_stereo_cameras(tmp_path / "nowhere")
+    left, right, _ = load_stereo_cameras(paths["camchain"])
+    with pytest.raises(ValueError, match="baseline_m must be > 0"):
+        StereoEventWindowDataset(paths["data"], left, left, num_events=800, crop=CROP)
+    wrong = PinholeCamera(left.fx, left.fy, left.cx, left.cy, (260, 346))
+    with pytest.raises(ValueError, match="wrong calibration"):
+        StereoEventWindowDataset(paths["data"], wrong, right, num_events=800, crop=CROP)
+
+
+def test_rectification_maps_are_applied(seq):
+    """The simulator's maps are the identity: rectifying gives the same samples; a shifted map moves both
+    cameras' events."""
+    from functools import partial
+
+    from eval.calibration import read_rectification_maps, rectify_events
+    from learned.train_egodepth import _rectifiers
+
+    paths, _, _ = seq
+    plain = _dataset(seq)[1]
+    same = _dataset(seq, rectify=_rectifiers(paths["camchain"]))[1]
+    for cam in ("left", "right"):
+        assert torch.equal(plain[cam]["x"], same[cam]["x"]) and torch.equal(plain[cam]["volume"], same[cam]["volume"])
+    maps = read_rectification_maps(paths["calib_dir"], paths["data"].name[: -len("_data.hdf5")])
+    shift = {"left": partial(rectify_events, map_x=maps.left_x + 0.25, map_y=maps.left_y),
+             "right": partial(rectify_events, map_x=maps.right_x + 0.25, map_y=maps.right_y)}
+    moved = _dataset(seq, rectify=shift)[1]
+    for cam in ("left", "right"):
+        assert np.isclose(np.median(moved[cam]["x"].numpy() % 1.0), 0.25)

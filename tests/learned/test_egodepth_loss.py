@@ -1,0 +1,134 @@
+"""learned.egodepth_loss: every term logged, gradcheck of the temporal term and of the total (float64),
+numba and torch backends agree, a two-step overfit on one stereo pair lowers every term."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from cmax.camera import PinholeCamera
+from eval.calibration import read_camchain
+from learned.egodepth_loss import EGODEPTH_TERMS, camera_flow_at_events, egodepth_loss
+from learned.egodepth_network import EgoDepthNet
+from learned.stereo_dataset import StereoEventWindowDataset, collate_stereo_windows
+from learned.torch_loss import timestamp_loss
+from tests.learned._egodepth_data import CROP, small_stereo_sequence
+
+
+def _events(rng, n, h, w):
+    return {"x": torch.tensor(rng.integers(0, w, n), dtype=torch.float64),
+            "y": torch.tensor(rng.integers(0, h, n), dtype=torch.float64),
+            "tau": torch.tensor(np.sort(rng.uniform(0, 1, n))), "pol": torch.tensor(rng.integers(0, 2, n)),
+            "offsets": torch.tensor([0, n // 2, n])}
+
+
+def _batch(seed=0, h=8, w=8, n=40):
+    rng = np.random.default_rng(seed)
+    k = torch.tensor([[20.0, 20.0, 3.5, 3.5]] * 2, dtype=torch.float64)
+    return {"left": _events(rng, n, h, w), "right": _events(rng, n, h, w), "intrinsics_left": k,
+            "intrinsics_right": k.clone(), "baseline_m": torch.tensor([0.1, 0.1], dtype=torch.float64)}
+
+
+def _outputs(rng, scales=((4, 4), (8, 8))):  # noqa: B008 - a tuple, immutable
+    disp = [torch.tensor(rng.uniform(0.3, 0.9, size=(2, 1, h, w)) * w / 8, requires_grad=True) for h, w in scales]
+    pose = torch.tensor(rng.normal(scale=0.02, size=(2, 6)), requires_grad=True)
+    return {"disparity": disp, "pose": pose}
+
+
+def test_terms_are_logged_separately_and_weighted():
+    rng = np.random.default_rng(1)
+    ol, orr, b = _outputs(rng), _outputs(rng), _batch(1)
+    out = egodepth_loss(ol, orr, b, 5, backend="torch")
+    for t in EGODEPTH_TERMS:
+        assert t in out and f"{t}_0" in out and f"{t}_1" in out
+        assert out[t].item() == pytest.approx(out[f"{t}_0"].item() + out[f"{t}_1"].item(), rel=1e-12)
+    want = out["temporal"] + 1.0 * out["stereo"] + 0.1 * out["consistency"] + 0.2 * out["smoothness"]
+    assert out["loss"].item() == pytest.approx(want.item(), rel=1e-12)
+    other = egodepth_loss(ol, orr, b, 5, lambda_stereo=0.0, lambda_consistency=0.0, lambda_smooth=0.0,
+                          backend="torch")
+    assert other["loss"].item() == pytest.approx(out["temporal"].item(), rel=1e-12)
+    numba = egodepth_loss(ol, orr, b, 5, backend="numba")
+    for k in out:
+        assert numba[k].item() == pytest.approx(out[k].item(), rel=1e-9, abs=1e-12)
+
+
+def test_gradcheck_temporal_term():
+    rng = np.random.default_rng(2)
+    b = _batch(2)
+    e = b["left"]
+    disp = torch.tensor(rng.uniform(2.0, 4.0, size=(2, 1, 4, 4)), requires_grad=True)
+    pose = torch.tensor(rng.normal(scale=0.02, size=(2, 6)), requires_grad=True)
+
+    def temporal(d, p):
+        _, uv = camera_flow_at_events(d, p, e, b["intrinsics_left"], b["baseline_m"], 5, (8, 8))
+        return timestamp_loss(e["x"], e["y"], e["tau"], e["pol"], uv[:, 0].contiguous(), uv[:, 1].contiguous(), 8, 8,
+                              e["offsets"], backend="torch")
+
+    assert torch.autograd.gradcheck(temporal, (disp, pose))
+
+
+def test_gradcheck_total():
+    rng = np.random.default_rng(3)
+    scales = ((2, 4), (4, 8))
+    ol, orr, b = _outputs(rng, scales), _outputs(rng, scales), _batch(3, 4, 8, 24)
+    inputs = (*ol["disparity"], ol["pose"], *orr["disparity"], orr["pose"])
+
+    def total(dl0, dl1, pl, dr0, dr1, pr):
+        return egodepth_loss({"disparity": [dl0, dl1], "pose": pl}, {"disparity": [dr0, dr1], "pose": pr}, b, 5,
+                             census_window=3, charbonnier_eps=0.1, backend="torch")["loss"]
+
+    assert torch.autograd.gradcheck(total, inputs, fast_mode=True)
+
+
+def test_missing_keys():
+    rng = np.random.default_rng(4)
+    b = _batch(4)
+    del b["baseline_m"]
+    with pytest.raises(KeyError, match="baseline_m"):
+        egodepth_loss(_outputs(rng), _outputs(rng), b, 5)
+    with pytest.raises(KeyError, match="'pose'"):
+        egodepth_loss({"disparity": []}, _outputs(rng), _batch(4), 5)
+
+
+@pytest.fixture(scope="module")
+def stereo_pair(tmp_path_factory):
+    paths = small_stereo_sequence(tmp_path_factory.mktemp("sim"))
+    st = read_camchain(paths["camchain"])
+    ds = StereoEventWindowDataset(paths["data"], PinholeCamera.from_calibration(st.left),
+                                  PinholeCamera.from_calibration(st.right), num_events=3000, crop=CROP, num_bins=5)
+    return collate_stereo_windows([ds[0]])
+
+
+def _two_steps(pair, weights, seed=0):
+    """Loss terms before and after two Adam steps on one stereo pair, optimising
+    ``temporal + weights[stereo] stereo + ...`` (a fresh, seeded network)."""
+    net = EgoDepthNet(5, base_channels=4, max_disparity_px=float(CROP[1]), seed=seed)
+    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
+    history = []
+    for _ in range(3):
+        out = net(torch.cat([pair["left"]["volume"], pair["right"]["volume"]]))
+        ol = {"disparity": [d[:1] for d in out["disparity"]], "pose": out["pose"][:1]}
+        orr = {"disparity": [d[1:] for d in out["disparity"]], "pose": out["pose"][1:]}
+        terms = egodepth_loss(ol, orr, pair, 5, census_window=3, dither_px=1.0, lambda_stereo=weights["stereo"],
+                              lambda_consistency=weights["consistency"], lambda_smooth=weights["smoothness"])
+        loss = terms["loss"] if weights["temporal"] else terms["loss"] - terms["temporal"]
+        history.append({k: float(terms[k].detach()) for k in EGODEPTH_TERMS} | {"loss": float(loss.detach())})
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return history[0], history[-1]
+
+
+def test_two_step_overfit_on_one_stereo_pair_lowers_every_term(stereo_pair):
+    """Two steps on the paper's total lower it, and each term trained alone for two steps goes down (under
+    the total the terms compete: the stereo term dominates the first steps and the temporal one may rise
+    by 0.1 % before falling, so every term's own gradient is checked on its own). With the events'
+    sub-pixel dither: on their integer coordinates the timestamp loss jumps at the first motion."""
+    paper = {"temporal": 1.0, "stereo": 1.0, "consistency": 0.1, "smoothness": 0.2}
+    first, last = _two_steps(stereo_pair, paper)
+    assert last["loss"] < first["loss"]
+    for term in EGODEPTH_TERMS:
+        alone = {t: (1.0 if t == term else 0.0) for t in EGODEPTH_TERMS}
+        first, last = _two_steps(stereo_pair, alone)
+        assert last[term] < first[term], (term, first, last)

@@ -1,0 +1,87 @@
+"""learned.predict_egodepth and the CLI (cmax train / predict --model egodepth): the result file holds
+velocities, metric depth and the rigid flow, consistent with each other, and cmax evaluate scores flow,
+ARPE / ARRE and depth from it."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from cmax.result_file import read_result
+from eval.evaluate import evaluate_flow
+from learned.predict_egodepth import predict_egodepth
+from learned.train_egodepth import EgoDepthConfig, train_egodepth
+from scripts.cli import main
+from tests.learned._egodepth_data import CROP, small_stereo_sequence
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    seq = small_stereo_sequence(tmp_path_factory.mktemp("sim"))
+    run = tmp_path_factory.mktemp("run")
+    cfg = EgoDepthConfig(num_events=800, crop=CROP, num_bins=5, batch_size=2, steps=2, lr=1e-3, seed=0,
+                         census_window=3, calib=str(seq["calib_dir"]))
+    train_egodepth(cfg, seq["data"], run, progress=False)
+    return seq, run / "checkpoint.pt"
+
+
+def test_result_is_consistent_and_scored_by_evaluate(trained, tmp_path):
+    seq, ckpt = trained
+    out = predict_egodepth(ckpt, seq["data"], 1, tmp_path / "pred.h5", progress=False)
+    res = read_result(out)
+    assert res.attrs["method"] == "learned_egodepth" and res.ok.all() and len(res) > 3
+    for key in ("angular_velocity_rad_per_s", "linear_velocity", "depth_m", "pose_euler_rad", "pose_translation_m"):
+        assert key in res.extras and np.all(np.isfinite(res.extras[key]))
+    assert res.extras["depth_m"].shape == (len(res), 65, 86)
+    fx, fy, cx, cy = 49.7689951222694, 49.7689951222694, 43.72606266936877, 31.32803921091476
+    assert res.attrs["focal_px"] == pytest.approx(fx) and res.attrs["baseline_m"] == pytest.approx(0.0999)
+    k = 2
+    span = res.extras["input_t1_s"][k] - res.extras["input_t0_s"][k]
+    eul, trans = res.extras["pose_euler_rad"][k], res.extras["pose_translation_m"][k]
+    r = Rotation.from_euler("xyz", eul).as_matrix()
+    # the camera's velocities give back the network's pose (R_rel = R^T, t_rel = -R^T T)
+    r_rel = Rotation.from_rotvec(res.extras["angular_velocity_rad_per_s"][k] * span).as_matrix()
+    np.testing.assert_allclose(r_rel, r.T, atol=1e-9)
+    np.testing.assert_allclose(res.extras["linear_velocity"][k] * span, -r.T @ trans, atol=1e-9)
+    # the flow is the reprojection of the written depth with that pose, at a few pixels, by hand
+    depth = res.extras["depth_m"][k].astype(np.float64)
+    for y, x in ((0, 0), (30, 40), (64, 85), (10, 70)):
+        z = depth[y, x]
+        p = z * np.array([(x - cx) / fx, (y - cy) / fy, 1.0])
+        q = r @ p + trans
+        want = np.array([fx * q[0] / q[2] + cx - x, fy * q[1] / q[2] + cy - y]) / span
+        np.testing.assert_allclose(res.flow_px_per_s[k][:, y, x], want, rtol=2e-3, atol=1e-3)
+    m = evaluate_flow(seq["data"], seq["gt"], out, 1, "standard", tmp_path / "eval", progress=False, section="all",
+                      figures=1)
+    assert m["sequence_metrics"]["n_windows"] == len(res)
+    assert np.isfinite(m["egomotion"]["arpe_deg"]) and np.isfinite(m["egomotion"]["arre_rad"])
+    assert m["egomotion"]["n_windows"] > 0
+    assert all(np.isfinite(m["depth"][c]) for c in ("10", "20", "30"))
+    assert "figures/trajectory.png" in m["figures"]
+    full = read_result(predict_egodepth(ckpt, seq["data"], 1, tmp_path / "full.h5", region="full", progress=False))
+    np.testing.assert_allclose(full.extras["depth_m"], res.extras["depth_m"])  # disparity: whole sensor either way
+    assert not np.allclose(full.extras["pose_euler_rad"], res.extras["pose_euler_rad"])
+
+
+def test_cli_train_and_predict_egodepth(trained, tmp_path, capsys):
+    seq, ckpt = trained
+    cfg = tmp_path / "ego.toml"
+    cfg.write_text('[train]\nnum_events = 800\ncrop = [48, 64]\nnum_bins = 5\nbatch_size = 2\nsteps = 1\n'
+                   'census_window = 3\n')
+    run = tmp_path / "run"
+    assert main(["train", "--model", "egodepth", "--data", str(seq["data"]), "--out", str(run), "--config", str(cfg),
+                 "--calib", str(seq["calib_dir"]), "--no-progress"]) == 0
+    assert (run / "checkpoint.pt").is_file()
+    out = tmp_path / "pred.h5"
+    assert main(["predict", "--model", "egodepth", "--checkpoint", str(run / "checkpoint.pt"), "--data",
+                 str(seq["data"]), "--dt", "1", "--out", str(out), "--no-progress"]) == 0
+    assert "depth_m" in read_result(out, load_flow=False).extras
+    capsys.readouterr()
+    assert main(["predict", "--checkpoint", str(ckpt), "--data", str(seq["data"]), "--dt", "1", "--out",
+                 str(tmp_path / "flow.h5"), "--no-progress"]) == 2
+    assert "use --model egodepth" in capsys.readouterr().err
+    assert main(["train", "--model", "egodepth", "--data", str(seq["data"]), "--out", str(tmp_path / "r2"),
+                 "--config", str(cfg), "--no-progress"]) == 2
+    assert "calib" in capsys.readouterr().err
+    assert main(["train", "--data", str(seq["data"]), "--out", str(tmp_path / "r3"), "--calib", "x"]) == 2

@@ -1,0 +1,124 @@
+"""learned.train_egodepth: every term in metrics.csv, exact resume, the separate checkpoint format (a flow
+checkpoint refused by name and vice versa), config checks."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+
+import pytest
+import torch
+
+from learned.predict import predict
+from learned.predict_egodepth import predict_egodepth
+from learned.train import KNOWN_FORMATS, CheckpointError, TrainConfig, load_checkpoint, train
+from learned.train_egodepth import CHECKPOINT_FORMAT, EgoDepthConfig, load_egodepth_checkpoint, train_egodepth
+from tests.learned._egodepth_data import CROP, small_stereo_sequence
+
+# 5177 left events: 6 samples of 800, 3 batches of 2 per epoch: 4 steps cross an epoch boundary
+BASE = {"num_events": 800, "crop": CROP, "num_bins": 5, "batch_size": 2, "steps": 4, "checkpoint_every": 2,
+        "lr": 1e-3, "seed": 3, "width": "quarter", "census_window": 3}
+
+
+@pytest.fixture(scope="module")
+def seq(tmp_path_factory):
+    return small_stereo_sequence(tmp_path_factory.mktemp("sim"))
+
+
+@pytest.fixture(scope="module")
+def cfg(seq):
+    return EgoDepthConfig(**BASE, calib=str(seq["calib_dir"]))
+
+
+@pytest.fixture(scope="module")
+def straight(seq, cfg, tmp_path_factory):
+    run = tmp_path_factory.mktemp("straight")
+    return train_egodepth(cfg, seq["data"], run, progress=False), run
+
+
+def _rows(path):
+    with open(path, newline="") as fh:
+        return [r[:-1] for r in csv.reader(fh)]
+
+
+def test_defaults_follow_the_paper():
+    c = EgoDepthConfig()
+    assert (c.lambda_stereo, c.lambda_consistency, c.lambda_smooth) == (1.0, 0.1, 0.2)
+    assert (c.num_events, c.crop, c.num_bins) == (30000, (256, 256), 9)
+    assert c.architecture()["max_disparity_px"] == 256.0
+    assert KNOWN_FORMATS[CHECKPOINT_FORMAT][1] == "egodepth"
+
+
+def test_metrics_log_every_term_and_the_checkpoint_holds_the_cameras(straight):
+    summary, run = straight
+    rows = _rows(run / "metrics.csv")
+    header = rows[0]
+    for term in ("temporal", "stereo", "consistency", "smoothness"):
+        assert term in header and all(f"{term}_{s}" in header for s in range(4))
+    assert [r[0] for r in rows[1:]] == ["1", "2", "3", "4"] and summary["steps"] == 4
+    ckpt = load_egodepth_checkpoint(run / "checkpoint.pt")
+    assert ckpt["format"] == CHECKPOINT_FORMAT and ckpt["step"] == 4
+    assert ckpt["cameras"]["right"]["baseline_m"] == pytest.approx(0.0999)
+
+
+def test_resume_matches_an_uninterrupted_run(straight, seq, cfg, tmp_path):
+    summary, run = straight
+    first = train_egodepth(dataclasses.replace(cfg, steps=2), seq["data"], tmp_path, progress=False)
+    rest = train_egodepth(cfg, seq["data"], tmp_path, resume=True, progress=False)
+    assert first["losses"] + rest["losses"] == summary["losses"]
+    assert _rows(tmp_path / "metrics.csv") == _rows(run / "metrics.csv")
+    a, b = load_checkpoint(run / "checkpoint.pt", CHECKPOINT_FORMAT), load_checkpoint(tmp_path / "checkpoint.pt",
+                                                                                       CHECKPOINT_FORMAT)
+    assert all(torch.equal(a["model"][k], b["model"][k]) for k in a["model"])
+    with pytest.raises(CheckpointError, match=r"another config \(lambda_stereo: checkpoint 1.0, now 0.5"):
+        train_egodepth(dataclasses.replace(cfg, lambda_stereo=0.5), seq["data"], tmp_path, resume=True,
+                       progress=False)
+
+
+def test_flow_and_egodepth_checkpoints_are_told_apart(straight, seq, tmp_path):
+    _, run = straight
+    ego = run / "checkpoint.pt"
+    with pytest.raises(CheckpointError, match=r"not a cmax flow-network checkpoint .*egomotion \+ depth network "
+                                              r"\(use --model egodepth\)"):
+        load_checkpoint(ego)
+    with pytest.raises(CheckpointError, match="use --model egodepth"):
+        predict(ego, seq["data"], 1, tmp_path / "p.h5", progress=False)
+    flow_cfg = TrainConfig(num_events=800, crop=CROP, num_bins=5, batch_size=2, steps=1, seed=0)
+    flow_run = tmp_path / "flow"
+    train(flow_cfg, seq["data"], flow_run, progress=False)
+    with pytest.raises(CheckpointError, match=r"not a cmax egomotion \+ depth network checkpoint .*flow-network "
+                                              r"\(use --model flow\)"):
+        load_egodepth_checkpoint(flow_run / "checkpoint.pt")
+    with pytest.raises(CheckpointError, match="use --model flow"):
+        predict_egodepth(flow_run / "checkpoint.pt", seq["data"], 1, tmp_path / "q.h5", progress=False)
+    with pytest.raises(CheckpointError, match="use --model flow"):
+        train_egodepth(EgoDepthConfig(**BASE, calib=str(seq["calib_dir"])), seq["data"], flow_run, resume=True,
+                       progress=False)
+    with pytest.raises(CheckpointError, match="use --model egodepth"):
+        train(flow_cfg, seq["data"], run, resume=True, progress=False)
+
+
+def test_config_checks(seq, tmp_path):
+    with pytest.raises(ValueError, match="calib.*required"):
+        train_egodepth(EgoDepthConfig(**BASE), seq["data"], tmp_path, progress=False)
+    with pytest.raises(ValueError, match="census_window"):
+        EgoDepthConfig(census_window=4)
+    with pytest.raises(ValueError, match="EgoDepthConfig.camera"):
+        EgoDepthConfig(camera="right")
+    with pytest.raises(ValueError, match="EgoDepthConfig.val_data"):
+        EgoDepthConfig(val_data="a", val_gt="b")
+    with pytest.raises(ValueError, match="EgoDepthConfig.random_flip"):
+        EgoDepthConfig(random_flip=True)
+    with pytest.raises(TypeError, match="train_egodepth"):
+        train(EgoDepthConfig(**BASE, calib=str(seq["calib_dir"])), seq["data"], tmp_path / "f", progress=False)
+    path = tmp_path / "cfg.toml"
+    path.write_text('[train]\nnum_events = 800\ncrop = [48, 64]\nlambda_consistency = 0.3\ncalib = "x"\n')
+    c = EgoDepthConfig.from_toml(path)
+    assert (c.lambda_consistency, c.calib, c.lambda_smooth) == (0.3, "x", 0.2)
+    assert EgoDepthConfig.from_dict(c.to_dict()) == c
+
+
+def test_dataloader_workers_give_the_same_run(straight, seq, cfg, tmp_path):
+    summary, _ = straight
+    s = train_egodepth(dataclasses.replace(cfg, num_workers=2, steps=2), seq["data"], tmp_path, progress=False)
+    assert s["losses"] == summary["losses"][:2]

@@ -1,0 +1,119 @@
+"""``cmax demo``: the whole job on tiny simulated sequences (tables computed by cmax evaluate, the cache
+reused with identical numbers), the MVSEC-folder variant on a simulated folder laid out like MVSEC, bad
+input."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import pytest
+
+from eval.simulator import simulate
+from learned.train import TrainConfig, train
+from scripts.cli import main
+from scripts.demo import METHOD_EGO, METHOD_NET, METHOD_PATCH, METHOD_ZERO, DemoError, DemoSequence, run_demo
+
+SEQS = (DemoSequence("indoor_flying", 1, 0.25, "tiny_indoor", camera_scale=0.5),
+        DemoSequence("outdoor_driving", 1, 0.2, "tiny_driving", camera_scale=0.5))
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    """A network checkpoint made by the project's own trainer (two steps: the plumbing, not accuracy)."""
+    root = tmp_path_factory.mktemp("ckpt")
+    sim = simulate("indoor_flying", root / "sim", duration_s=0.2, seed=5, progress=False, camera_scale=0.5)
+    cfg = TrainConfig(num_events=2000, crop=(64, 96), batch_size=2, steps=2, checkpoint_every=2)
+    return train(cfg, sim["data"], root / "run", progress=False)["checkpoint"]
+
+
+@pytest.fixture(scope="module")
+def demo_run(checkpoint, tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo")
+    first = run_demo(out, checkpoint=checkpoint, jobs=1, progress=False, real=False, sequences=SEQS, figures=0)
+    return out, first
+
+
+def _metrics(out):
+    files = (out / "eval").rglob("metrics.json")
+    return {p.relative_to(out / "eval").as_posix(): json.loads(p.read_text()) for p in files}
+
+
+def test_demo_tables_hold_every_method_on_every_sequence(demo_run):
+    out, first = demo_run
+    md = (out / "tables.md").read_text()
+    tex = (out / "tables.tex").read_text()
+    for method in (METHOD_PATCH, METHOD_EGO, METHOD_NET, METHOD_ZERO):
+        assert method in md and method.replace("_", r"\_") in tex
+    for seq in ("tiny_indoor", "tiny_driving"):
+        assert seq in md
+    assert "ARPE" in md and "dt = 1 frame" in md and "dt = 4 frames" in md
+    metrics = _metrics(out)
+    # every (sequence, method, dt) was scored by cmax evaluate, and the table shows those numbers
+    for seq in ("tiny_indoor", "tiny_driving"):
+        for key in ("0_zero_dt1", "1_patch_dt1", "3_network_dt1", "0_zero_dt4", "1_patch_dt4", "2_egomotion_dt4",
+                    "3_network_dt4"):
+            m = metrics[f"{seq}/{key}/metrics.json"]
+            assert m["sequence"] == seq and m["sequence_metrics"]["n_windows"] > 0
+        patch = metrics[f"{seq}/1_patch_dt4/metrics.json"]["sequence_metrics"]["aee"]
+        assert f"{patch:.2f}" in md
+        assert "egomotion" in metrics[f"{seq}/2_egomotion_dt4/metrics.json"]
+    # the solver does better than doing nothing on the indoor sequence (the figures are real)
+    zero = metrics["tiny_indoor/0_zero_dt4/metrics.json"]["sequence_metrics"]["aee"]
+    solved = metrics["tiny_indoor/1_patch_dt4/metrics.json"]["sequence_metrics"]["aee"]
+    assert solved < zero
+    assert sorted(p.name for p in (out / "figures").glob("*.png")) == sorted(
+        f"{s}_dt{d}_comparison.png" for s in ("tiny_indoor", "tiny_driving") for d in (1, 4))
+    assert first["sequences"] == ["tiny_indoor", "tiny_driving"]
+
+
+def test_demo_rerun_reuses_the_cache_with_identical_numbers(demo_run, checkpoint, capsys):
+    out, first = demo_run
+    before = _metrics(out)
+    data = out / "cache" / "custom" / "tiny_indoor" / "tiny_indoor_data.hdf5"
+    stamp = data.stat().st_mtime_ns
+    capsys.readouterr()
+    again = run_demo(out, checkpoint=checkpoint, jobs=1, progress=False, real=False, sequences=SEQS, figures=0)
+    said = capsys.readouterr().out
+    assert said.count("reusing the cached simulation") == 2
+    assert data.stat().st_mtime_ns == stamp
+    assert again["tables"] == first["tables"]
+    after = _metrics(out)
+    assert after.keys() == before.keys()
+    for key, m in before.items():
+        assert after[key]["sequence_metrics"] == m["sequence_metrics"], key
+
+
+def test_demo_on_a_folder_laid_out_like_mvsec(checkpoint, tmp_path, capsys):
+    root = tmp_path / "mvsec"
+    sim = simulate("indoor_flying", root, name="indoor_flying1", duration_s=0.25, seed=2, progress=False,
+                   camera_scale=0.5)
+    shutil.move(str(sim["calib_dir"]), str(root / "indoor_flying_calib"))
+    out = tmp_path / "out"
+    rc = main(["demo", "--mvsec", str(root), "--out", str(out), "--checkpoint", str(checkpoint), "--jobs", "1",
+               "--all-windows", "--no-progress"])
+    said = capsys.readouterr()
+    assert rc == 0, said.err
+    assert "skipping outdoor_day1 (missing outdoor_day1_data.hdf5, outdoor_day1_gt.hdf5)" in said.out
+    md = (out / "tables.md").read_text()
+    assert "indoor_flying1" in md and METHOD_EGO in md and METHOD_NET in md
+    assert not (out / "davis346_flow.h5").exists()  # the real recording belongs to the simulated default
+
+
+def test_demo_bad_input(checkpoint, tmp_path, capsys):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(DemoError, match="none of outdoor_day1, indoor_flying1.*missing indoor_flying1_data.hdf5"):
+        run_demo(tmp_path / "o1", mvsec=empty, checkpoint=checkpoint, progress=False)
+    with pytest.raises(DemoError, match="no such folder"):
+        run_demo(tmp_path / "o2", mvsec=tmp_path / "nowhere", checkpoint=checkpoint, progress=False)
+    with pytest.raises(DemoError, match="does not exist"):
+        run_demo(tmp_path / "o3", checkpoint=tmp_path / "missing.pt", progress=False)
+    rc = main(["demo", "--checkpoint", str(tmp_path / "missing.pt"), "--out", str(tmp_path / "o4")])
+    assert rc == 2 and "cmax: error:" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["demo", "--help"])
+    assert "--mvsec" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    assert "demo" in capsys.readouterr().out
