@@ -19,6 +19,8 @@ Run folder (``run_dir``):
 * ``metrics.csv``: one row per step (every loss term separately, learning rate, seconds), appended
   and flushed as it goes; on resume the rows after the checkpoint's step are dropped first;
 * ``config.json``: the config of the run;
+* ``tensorboard/``: the same per-step scalars for TensorBoard, when the ``tensorboard`` package is
+  installed (:func:`tensorboard_writer`);
 * with validation configured (``val_data``, ``val_gt``): ``validation.csv`` (step, AEE, outlier %,
   windows) after every checkpoint, and ``val/`` (the last prediction and its evaluation).
 
@@ -454,6 +456,16 @@ def train(config: TrainConfig, data_files: str | os.PathLike | Sequence[str | os
                         CHECKPOINT_FORMAT, arch, validate=validate, progress=progress)
 
 
+def tensorboard_writer(folder: Path):
+    """A ``torch.utils.tensorboard.SummaryWriter`` logging into ``folder`` when the ``tensorboard`` package
+    is installed (every loss term, the learning rate, per step, beside ``metrics.csv``), else None."""
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:  # tensorboard not installed: metrics.csv only
+        return None
+    return SummaryWriter(log_dir=str(folder))
+
+
 def check_resume(run_dir: Path, resume: bool, arch: dict, config, checkpoint_format: str) -> dict | None:
     """The checkpoint to resume from (None for a fresh run), checked against ``arch`` and ``config``
     (a dataclass with ``to_dict``); shared by the trainers.
@@ -565,6 +577,7 @@ def run_training(config, run_dir: Path, ckpt: dict | None, model: torch.nn.Modul
                unit="step", dynamic_ncols=True)
     fh = metrics_path.open("a", newline="", encoding="utf-8")
     writer = csv.writer(fh)
+    board = tensorboard_writer(run_dir / "tensorboard")
     if header is not None:
         loss_keys = header[4:-1]
     try:
@@ -610,6 +623,11 @@ def run_training(config, run_dir: Path, ckpt: dict | None, model: torch.nn.Modul
                                  *(repr(float(terms[k].detach())) for k in loss_keys),
                                  f"{time.perf_counter() - t0:.4f}"])
                 fh.flush()
+                if board is not None:
+                    board.add_scalar("loss", value, step)
+                    board.add_scalar("lr", optimiser.param_groups[0]["lr"], step)
+                    for k in loss_keys:
+                        board.add_scalar(k, float(terms[k].detach()), step)
                 bar.update(1)
                 bar.set_postfix(loss=f"{value:.4g}", epoch=epoch)
                 if step % config.checkpoint_every == 0:
@@ -621,6 +639,8 @@ def run_training(config, run_dir: Path, ckpt: dict | None, model: torch.nn.Modul
     finally:
         fh.close()
         bar.close()
+        if board is not None:
+            board.close()
     return {"steps": step, "start_step": start_step, "final_loss": losses[-1] if losses else None,
             "losses": losses, "validation": validations, "checkpoint": ckpt_path, "metrics": metrics_path,
             "seconds": time.perf_counter() - t_start}

@@ -244,3 +244,45 @@ def test_export_checkpoint_predicts_the_same(straight, sim_file, tmp_path):
 
     np.testing.assert_array_equal(read_result(a).flow_px_per_s, read_result(b).flow_px_per_s)
     assert "optimizer" not in load_checkpoint(slim)
+
+
+def test_tensorboard_scalars_when_installed(sim_file, tmp_path, monkeypatch):
+    # tensorboard is not installed here: a stand-in SummaryWriter records what the trainer would log
+    import sys
+    import types
+
+    logged = []
+
+    class FakeWriter:
+        def __init__(self, log_dir):
+            self.log_dir = log_dir
+
+        def add_scalar(self, tag, value, step):
+            logged.append((tag, float(value), int(step)))
+
+        def close(self):
+            logged.append(("closed", 0.0, 0))
+
+    fake = types.ModuleType("torch.utils.tensorboard")
+    fake.SummaryWriter = FakeWriter
+    monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", fake)
+    summary = train(dataclasses.replace(CFG, steps=2), sim_file, tmp_path, progress=False)
+    losses = [(v, s) for t, v, s in logged if t == "loss"]
+    assert losses == [(pytest.approx(x), i + 1) for i, x in enumerate(summary["losses"])]
+    assert {t for t, _, _ in logged} >= {"loss", "lr", "timestamp", "smooth", "closed"}
+    monkeypatch.delitem(sys.modules, "torch.utils.tensorboard")
+    monkeypatch.setattr("builtins.__import__", _refusing_import("torch.utils.tensorboard"))
+    assert train_mod.tensorboard_writer(tmp_path / "tb") is None
+
+
+def _refusing_import(name):
+    import builtins
+
+    real = builtins.__import__
+
+    def imp(mod, *args, **kwargs):
+        if mod == name:
+            raise ImportError(f"no {name}")
+        return real(mod, *args, **kwargs)
+
+    return imp
