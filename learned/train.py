@@ -49,8 +49,14 @@ while the timestamp loss trains alongside. The checkpoint kept for the demo
 (``learned/checkpoints/``) was trained so.
 
 A non-finite loss or gradient stops the run with :class:`TrainingError` naming the step, before the
-optimiser step; the last good checkpoint is kept as it was. Not done here: multi-GPU / multi-node
-(DistributedDataParallel).
+optimiser step; the last good checkpoint is kept as it was.
+
+Several processes (``torchrun --nproc_per_node K -m scripts.cli train ...``; :func:`init_distributed_from_env`
+joins the group, gloo on CPU, NCCL on GPUs): the network is wrapped in ``DistributedDataParallel``, each
+process takes every K-th sample of the epoch order, so one step's K batches of ``batch_size`` are the
+single-process batch of K x ``batch_size`` (the tests hold that the weights match), and process 0
+writes the run folder (the others keep their identical checkpoints and logs in ``RUN_DIR/rank<k>/``;
+validation runs on process 0 only).
 
 The loop (:func:`run_training`) and the resume check (:func:`check_resume`) are shared with the
 egomotion + depth trainer (:mod:`learned.train_egodepth`), whose checkpoints have their own format
@@ -97,7 +103,9 @@ __all__ = [
     "KNOWN_FORMATS",
     "build_model",
     "check_resume",
+    "distributed_rank_world",
     "export_checkpoint",
+    "init_distributed_from_env",
     "load_checkpoint",
     "model_from_checkpoint",
     "run_training",
@@ -347,10 +355,13 @@ def model_from_checkpoint(ckpt: dict, path: str | os.PathLike = "checkpoint", bu
 
 
 class _EpochSampler(Sampler):
-    """Indices of one epoch in the order ``default_rng([seed, epoch]).permutation(n)``, from ``skip`` on."""
+    """Indices of one epoch in the order ``default_rng([seed, epoch]).permutation(n)``, from ``skip`` on;
+    with ``world`` processes, process ``rank`` takes every ``world``-th of them (from its own offset), so
+    the processes' batches of one step together are the single-process batch of ``world`` times the
+    size."""
 
-    def __init__(self, n: int, seed: int, epoch: int, skip: int = 0) -> None:
-        self.order = np.random.default_rng([seed, epoch]).permutation(n)[skip:]
+    def __init__(self, n: int, seed: int, epoch: int, skip: int = 0, rank: int = 0, world: int = 1) -> None:
+        self.order = np.random.default_rng([seed, epoch]).permutation(n)[skip:][rank::world]
 
     def __iter__(self):
         return iter(int(i) for i in self.order)
@@ -430,6 +441,9 @@ def train(config: TrainConfig, data_files: str | os.PathLike | Sequence[str | os
     if arch.get("model", "flow") != "flow":
         raise TypeError(f"train() trains the flow network; a {type(config).__name__} goes to "
                         "learned.train_egodepth.train_egodepth")
+    rank, world = distributed_rank_world()
+    if rank > 0:  # the other processes keep their own (identical) checkpoints and logs out of the way
+        run_dir = run_dir / f"rank{rank}"
     ckpt = check_resume(run_dir, resume, arch, config, CHECKPOINT_FORMAT)  # before touching the data
     device = torch.device(config.device)
     dataset = EventWindowDataset(data_files, num_events=config.num_events, crop=config.crop,
@@ -439,21 +453,47 @@ def train(config: TrainConfig, data_files: str | os.PathLike | Sequence[str | os
                                  teacher_files=config.teacher_files if config.teacher_weight > 0 else None)
     model = build_model(arch, seed=config.seed).to(device)
     counter = {"step": 0 if ckpt is None else int(ckpt["step"])}  # the optimiser step a batch is for
+    net = model
+    if world > 1:  # gradients averaged over the processes (torchrun; gloo on CPU, NCCL on GPUs)
+        from torch.nn.parallel import DistributedDataParallel
+
+        net = DistributedDataParallel(model)
 
     def step_terms(batch: dict) -> dict:
-        flows = model(batch["volume"].to(device))
+        flows = net(batch["volume"].to(device))
         terms = _loss_fn(flows, {k: v.to(device) for k, v in batch.items() if isinstance(v, torch.Tensor)}, config,
                          counter["step"])
         counter["step"] += 1
         return terms
 
     validate = None
-    if config.val_data is not None:
+    if config.val_data is not None and rank == 0:
         def validate(step: int) -> dict:
             return _validate(config, run_dir, run_dir / CHECKPOINT_NAME, step)
 
     return run_training(config, run_dir, ckpt, model, dataset, collate_event_windows, step_terms,
                         CHECKPOINT_FORMAT, arch, validate=validate, progress=progress)
+
+
+def distributed_rank_world() -> tuple[int, int]:
+    """``(rank, world size)`` of this process in an initialised ``torch.distributed`` group, else (0, 1)."""
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def init_distributed_from_env(device: str = "cpu") -> bool:
+    """Join the process group that ``torchrun`` describes in the environment (``WORLD_SIZE`` > 1): gloo on
+    CPU, NCCL on CUDA. Returns whether this process is part of a multi-process run."""
+    import torch.distributed as dist
+
+    if int(os.environ.get("WORLD_SIZE", "1")) <= 1:
+        return False
+    if not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if str(device).startswith("cuda") else "gloo")
+    return True
 
 
 def tensorboard_writer(folder: Path):
@@ -507,7 +547,9 @@ def run_training(config, run_dir: Path, ckpt: dict | None, model: torch.nn.Modul
     ckpt_path = run_dir / CHECKPOINT_NAME
     metrics_path = run_dir / METRICS_NAME
     resume = ckpt is not None
-    batches_per_epoch = len(dataset) // config.batch_size
+    rank, world = distributed_rank_world()
+    lead = rank == 0  # the process that writes checkpoints and logs
+    batches_per_epoch = len(dataset) // (config.batch_size * world)
     if batches_per_epoch < 1:
         raise ValueError(f"the data hold {len(dataset)} samples of {config.num_events} events, fewer than one "
                          f"batch of batch_size={config.batch_size}; use more data, fewer events or a smaller batch")
@@ -573,7 +615,7 @@ def run_training(config, run_dir: Path, ckpt: dict | None, model: torch.nn.Modul
     losses: list[float] = []
     start_step = step
     t_start = time.perf_counter()
-    bar = tqdm(total=config.steps, initial=min(step, config.steps), disable=not progress, desc="train",
+    bar = tqdm(total=config.steps, initial=min(step, config.steps), disable=not progress or not lead, desc="train",
                unit="step", dynamic_ncols=True)
     fh = metrics_path.open("a", newline="", encoding="utf-8")
     writer = csv.writer(fh)
@@ -588,7 +630,8 @@ def run_training(config, run_dir: Path, ckpt: dict | None, model: torch.nn.Modul
                 scheduler.step()
             dataset.set_epoch(epoch)
             first = position
-            sampler = _EpochSampler(len(dataset), config.seed, epoch, first * config.batch_size)
+            sampler = _EpochSampler(len(dataset), config.seed, epoch, first * config.batch_size * world, rank,
+                                    world)
             loader = DataLoader(dataset, batch_size=config.batch_size, sampler=sampler, drop_last=True,
                                 collate_fn=collate_fn, num_workers=config.num_workers,
                                 generator=torch.Generator().manual_seed(config.seed * 1_000_003 + epoch))

@@ -494,6 +494,10 @@ def _run_train(args) -> int:
             if len(args.teacher) != len(args.data):
                 raise CliError(f"--teacher needs one file per --data file ({len(args.data)}), got {len(args.teacher)}")
             config = dataclasses.replace(config, teacher_files=tuple(str(t) for t in args.teacher))
+        if args.model == "flow":
+            from learned.train import init_distributed_from_env
+
+            init_distributed_from_env(config.device)  # under torchrun: join its process group
         s = run(config, args.data, args.out, resume=args.resume, progress=not args.no_progress)
     except (CheckpointError, TrainingError, ValueError, RuntimeError) as exc:
         raise CliError(str(exc)) from exc
