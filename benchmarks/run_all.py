@@ -21,7 +21,7 @@ __all__ = ["BENCHMARKS", "main"]
 
 HERE = Path(__file__).resolve().parent
 BENCHMARKS = {"volume": "bench_volume.py", "loss": "bench_loss.py", "solver": "bench_solver.py",
-              "torch_loss": "bench_torch_loss.py", "egomotion": "bench_egomotion.py"}
+              "torch_loss": "bench_torch_loss.py", "egomotion": "bench_egomotion.py", "network": "bench_network.py"}
 
 
 def main() -> int:
