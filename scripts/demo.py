@@ -8,7 +8,8 @@ On the embedded default (no download), for each demo sequence (a small simulated
    window, ``--min-window-events``) and dt = 4;
 2. ``cmax solve --method egomotion`` (angular and linear velocity, per-patch depth), dt = 4;
 3. ``cmax predict`` the flow network (the checkpoint kept in the repository, trained by ``cmax train``:
-   see ``learned/checkpoints/README.md``), dt = 1 and dt = 4;
+   see ``learned/checkpoints/README.md``), dt = 1 and dt = 4, on the 30,000 events centred on each
+   window (15,000 for indoor dt = 1, as the paper evaluates);
 4. ``cmax evaluate`` every result file against the ground truth (standard protocol), and a zero-flow
    result of the same windows as the reference row, then the tables
    (flow dt = 1 and dt = 4: AEE and % outlier; egomotion: ARPE / ARRE) printed and written as
@@ -211,7 +212,8 @@ def _run_sequence(name: str, paths: dict, out: Path, checkpoint: Path, jobs: int
     for dt in (1, 4):
         pred = runs / f"network_dt{dt}.h5"
         pred.unlink(missing_ok=True)
-        count = "15000" if dt == 1 else "30000"
+        outdoor = name.startswith("outdoor") or "driving" in name
+        count = "15000" if dt == 1 and not outdoor else "30000"  # the paper: 15,000 indoors, 30,000 outdoors
         _cmax(["predict", "--checkpoint", str(checkpoint), "--data", data, "--dt", str(dt), "--out", str(pred),
                "--num-events", count, "--full-sensor", *quiet], f"the network on {name}, dt = {dt}")
         results[(METHOD_NET, dt)] = pred
