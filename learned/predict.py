@@ -67,6 +67,15 @@ def window_input(data: MvsecData, t0_s: float, t1_s: float, count: int):
     return "ok", ev, (i0, i1)
 
 
+def network_record(t0_s: float, t1_s: float, e0: int, e1: int, flow: np.ndarray, status: str, start: float,
+                   extras: dict) -> WindowRecord:
+    """The result-file row of a network's window (no loss values, no iterations; ``start`` is the
+    ``time.perf_counter()`` at which the window's work began)."""
+    return WindowRecord(t0_s=t0_s, t1_s=t1_s, flow_px_per_s=flow, loss_before=np.nan, loss_after=np.nan,
+                        seconds=time.perf_counter() - start, iterations=0, num_events=e1 - e0, status=status,
+                        event_i0=e0, event_i1=e1, extras=extras)
+
+
 def check_predict_args(region: str, dt, out, data_file) -> tuple[int, Path, Path]:
     """``(dt, out, data_file)`` checked (ValueError naming the argument): a known region, a positive whole
     number of frames, an output that is not the input. Shared by the predictors."""
@@ -157,10 +166,7 @@ def predict(checkpoint: str | os.PathLike, data_file: str | os.PathLike, dt: int
                         with torch.no_grad():
                             uv = model(vol.unsqueeze(0).to(device))[-1][0, :, :ch, :cw].double().cpu().numpy()
                         flow[:, y0:y0 + ch, x0:x0 + cw] = uv * (bins - 1) / (tn1 - tn0)
-                writer.write(k, WindowRecord(
-                    t0_s=t0, t1_s=t1, flow_px_per_s=flow, loss_before=np.nan, loss_after=np.nan,
-                    seconds=time.perf_counter() - start, iterations=0, num_events=e1 - e0, status=status,
-                    event_i0=e0, event_i1=e1, extras=extras))
+                writer.write(k, network_record(t0, t1, e0, e1, flow, status, start, extras))
     finally:
         data.close()
     return out

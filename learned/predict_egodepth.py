@@ -38,10 +38,10 @@ from tqdm import tqdm
 
 from cmax.camera import PinholeCamera
 from cmax.mvsec import MvsecData
-from cmax.result_file import ResultWriter, WindowRecord
+from cmax.result_file import ResultWriter
 
 from .egodepth_geometry import flow_from_disparity_pose, pose_to_relative_motion, rotation_matrix_to_rotvec
-from .predict import check_predict_args, input_count, window_input
+from .predict import check_predict_args, input_count, network_record, window_input
 from .train_egodepth import egodepth_model_from_checkpoint, load_egodepth_checkpoint, load_stereo_cameras
 from .volume import event_volume
 
@@ -150,10 +150,7 @@ def predict_egodepth(checkpoint: str | os.PathLike, data_file: str | os.PathLike
                         extras["depth_m"] = (cam.fx * baseline / disp[0, 0].numpy()).astype(np.float32)
                         extras["pose_euler_rad"] = pose[0, :3].numpy()
                         extras["pose_translation_m"] = pose[0, 3:].numpy()
-                writer.write(k, WindowRecord(
-                    t0_s=t0, t1_s=t1, flow_px_per_s=flow, loss_before=np.nan, loss_after=np.nan,
-                    seconds=time.perf_counter() - start, iterations=0, num_events=e1 - e0, status=status,
-                    event_i0=e0, event_i1=e1, extras=extras))
+                writer.write(k, network_record(t0, t1, e0, e1, flow, status, start, extras))
     finally:
         data.close()
     return out
