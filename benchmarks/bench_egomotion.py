@@ -2,7 +2,9 @@
 
 Usage: ``python benchmarks/bench_egomotion.py [--quick]``. Targets (issue 4): rotation <= 10 ms,
 6-DoF (``EgomotionSolver``) <= 50 ms per 30k-event window, one thread; printed beside
-``PatchFlowSolver.solve`` of the same windows (ratios measured in the same run).
+``PatchFlowSolver.solve`` of the same windows (ratios measured in the same run). The 6-DoF solve is
+timed with its default start (``rigid_init="flow"``: the patch-flow solve, then a rigid fit) and with
+the plane sweep's start (``rigid_init="sweep"``).
 
 Windows (deterministic): ``cmax.synthetic.make_window`` rotation (seed 0), capped at 30,000 events,
 and 30,000-event windows of a simulated ``indoor_flying`` sequence (``eval.simulator``, 0.4 s,
@@ -20,7 +22,7 @@ import _timing  # noqa: I001  (first: pins the BLAS pools before numpy loads)
 from bench_solver import loss_eval_cost
 
 from cmax.camera import PinholeCamera
-from cmax.egomotion import EgomotionSolver, RotationSolver
+from cmax.egomotion import EgomotionConfig, EgomotionSolver, RotationSolver
 from cmax.events import from_mvsec
 from cmax.patch_flow import PatchFlowConfig, PatchFlowSolver
 from cmax.synthetic import make_window
@@ -66,12 +68,13 @@ def main(argv=None) -> int:
     wins, camera = windows(args.quick)
     repeats = 1 if args.quick else 3
     solvers = {"rotation": RotationSolver(camera), "6-DoF": EgomotionSolver(camera),
+               "6-DoF sweep": EgomotionSolver(camera, EgomotionConfig(rigid_init="sweep")),
                "patch flow": PatchFlowSolver((H, W))}
     print(_timing.machine_line())
     print()
-    print("| window | events | rotation ms | 6-DoF ms | patch flow ms | rotation / patch | 6-DoF / patch | "
-          "loss+grad ms | rotation / loss+grad | 6-DoF / loss+grad |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("| window | events | rotation ms | 6-DoF ms | 6-DoF sweep-start ms | patch flow ms | rotation / patch | "
+          "6-DoF / patch | loss+grad ms | rotation / loss+grad | 6-DoF / loss+grad |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for name, ev, t0, t1 in wins:
         ms, res = {}, {}
         for k, s in solvers.items():
@@ -79,10 +82,13 @@ def main(argv=None) -> int:
             ms[k] = 1e3 * sec
         # same-run reference: one full-resolution loss + gradient of the window at the patch-flow solution
         ref = 1e3 * loss_eval_cost(PatchFlowConfig(), ev, t0, t1, res["patch flow"].flow_px_per_s, 3)
-        print(f"| {name} | {len(ev)} | {ms['rotation']:.1f} | {ms['6-DoF']:.1f} | {ms['patch flow']:.1f} | "
+        print(f"| {name} | {len(ev)} | {ms['rotation']:.1f} | {ms['6-DoF']:.1f} | {ms['6-DoF sweep']:.1f} | "
+              f"{ms['patch flow']:.1f} | "
               f"{ms['rotation'] / ms['patch flow']:.2f} | {ms['6-DoF'] / ms['patch flow']:.2f} | {ref:.2f} | "
               f"{ms['rotation'] / ref:.1f} | {ms['6-DoF'] / ref:.0f} |")
     print()
+    print("6-DoF: the default start (the patch-flow solve and a rigid fit to it); sweep-start: "
+          "EgomotionConfig(rigid_init='sweep'), the rotation solve and the plane sweep.")
     print("Targets: rotation <= 10 ms, 6-DoF <= 50 ms (one thread, 30k events). 'loss+grad': one full-resolution "
           "timestamp loss + gradient of the window (the patch-flow solver's canvas, at its solution), measured in "
           "the same run: the ratios to it are the figures least sensitive to a busy machine.")

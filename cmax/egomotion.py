@@ -23,12 +23,16 @@ Rotation (:class:`RotationSolver`):
 3. A solution lowering the loss by less than ``min_improvement`` (relative to zero motion) is
    reported as ``no_motion`` with zero velocity (the camera barely moves; flagged, not diverged).
 
-Rigid motion (:class:`EgomotionSolver`): the rotation first; then a plane sweep (each of
-``num_directions`` translation directions with each of a set of inverse depths, scored per depth patch)
-picks the starting direction and the per-patch inverse depths; L-BFGS then refines ``w``, ``v`` and the
-inverse depths ``rho >= 0`` (bilinear between patch centres, Charbonnier smoothness between
-neighbouring patches) jointly, coarse to fine, each evaluation one fused kernel call
-(:meth:`cmax.motion_models.RigidField.timestamp_loss`).
+Rigid motion (:class:`EgomotionSolver`): a start, then L-BFGS refines ``w``, ``v`` and the inverse
+depths ``rho >= 0`` (bilinear between patch centres, Charbonnier smoothness between neighbouring
+patches) jointly, coarse to fine, each evaluation one fused kernel call
+(:meth:`cmax.motion_models.RigidField.timestamp_loss`). The start (``rigid_init``) is by default the
+patch-flow solve of the same window on the same loss, with a rigid motion fitted to its patch flows
+(:mod:`cmax.rigid_fit`); the alternative (and the fallback where the patch-flow solve finds nothing) is
+the rotation solve, then a plane sweep (each of ``num_directions`` translation directions with each of
+a set of inverse depths, scored per depth patch) picking the starting direction and the per-patch
+inverse depths. From the sweep's start the refinement ended in a worse minimum of the same objective on
+most simulated driving windows (measured: see :class:`EgomotionConfig`).
 
 **Monocular scale convention:** ``|v| = 1`` (a unit vector: only the direction is observable); the
 inverse depth is then in units of 1 / (distance travelled per second), i.e. ``rho_true |v_true|``,
@@ -50,10 +54,13 @@ from .motion_models import DenseRigidBasis, RigidField, RotationField, rotation_
 from .patch_flow import PatchFlowConfig, PatchFlowSolver, _blas_controller
 from .patch_model import PatchGrid
 from .patch_scores import affine_patch_scores, patch_scores
+from .rigid_fit import fit_rigid_to_flow, sphere_directions
 from .smoothness import charbonnier_smoothness
 
 __all__ = ["EgomotionConfig", "EgomotionResult", "EgomotionSolver", "RotationSolver", "solve_egomotion",
-           "solve_rotation", "sphere_directions"]
+           "solve_rotation", "sphere_directions", "RIGID_INITS"]
+
+RIGID_INITS = ("flow", "sweep")
 
 
 @dataclass(frozen=True)
@@ -77,6 +84,19 @@ class EgomotionConfig:
         with fewer events keep the median depth; sweep_scale, sweep_max_events: its canvas scale and
         events.
     depth_smooth_weight, depth_smooth_eps: Charbonnier smoothness of ``fx rho`` between patches.
+    rigid_init: the start of the rigid solve. ``"flow"`` (default): the patch-flow solve of the window
+        (:class:`cmax.patch_flow.PatchFlowSolver`, ``init_patch_size`` px patches, this config's eps,
+        margin, reference times and dither seed), then the rigid motion fitted to its patch flows
+        (:func:`cmax.rigid_fit.fit_rigid_to_flow`: patches with at least ``init_min_events`` events,
+        ``init_directions`` directions in the first search); no rotation solve. Falls back to the sweep
+        when the patch-flow solve is not ``ok`` or fewer than 6 patches have enough events.
+        ``"sweep"``: the rotation solve, then the plane sweep (below). Measured on the demo's simulated
+        sequences (dt = 4, ``cmax solve --method egomotion`` then ``cmax evaluate``, flow start / sweep
+        start): driving ARPE 11.0 / 29.6 deg, ARRE 0.016 / 0.040 rad, flow AEE 3.68 / 4.53 px;
+        indoor_flying ARPE 58.8 / 67.0 deg, ARRE 0.0033 / 0.0049 rad, AEE 0.29 / 0.33 px. On every 6th
+        driving window the flow start also reached the lower objective on 88 % of the windows. On the
+        synthetic box scene of ``tests/cmax/test_egomotion.py`` both end near the objective's own
+        minimum (~24 deg off there); the flow start costs ~25 % more time (``benchmarks/bench_egomotion.py``).
     rigid_starts: the best sweep candidates each solved on the first depth level; the lowest objective
         goes on to the finer levels. The sweep tries each direction with the rotation solve's ``w`` and
         with ``w - rho (-d_y, d_x, 0)`` (the rotation that the translation ``d`` at inverse depth ``rho``
@@ -116,6 +136,10 @@ class EgomotionConfig:
     sweep_max_events: int = 3000
     depth_smooth_weight: float = 0.003
     depth_smooth_eps: float = 0.05
+    rigid_init: str = "flow"
+    init_patch_size: int = 16
+    init_min_events: int = 20
+    init_directions: int = 600
 
     def __post_init__(self) -> None:
         n = len(self.level_scales)
@@ -133,6 +157,10 @@ class EgomotionConfig:
             raise ValueError("eps, dither, depth_smooth_weight must be >= 0 and depth_smooth_eps > 0")
         if self.num_directions < 1 or min(self.depth_patch_sizes) < 1:
             raise ValueError("num_directions and depth_patch_sizes must be >= 1")
+        if self.rigid_init not in RIGID_INITS:
+            raise ValueError(f"unknown rigid_init {self.rigid_init!r}; use one of {RIGID_INITS}")
+        if self.init_patch_size < 1 or self.init_directions < 1 or self.init_min_events < 1:
+            raise ValueError("init_patch_size, init_directions and init_min_events must be >= 1")
 
     def to_attrs(self) -> dict:
         """Flat dict of plain values, for HDF5 attributes."""
@@ -181,20 +209,6 @@ class EgomotionResult:
             out["inverse_depth" if self.metric else "relative_inverse_depth"] = np.asarray(
                 self.inverse_depth, np.float32)
         return {**out, **self.extras}
-
-
-def sphere_directions(n: int) -> np.ndarray:
-    """(n, 3) unit vectors spread over the sphere (Fibonacci lattice; deterministic); 26 gives the
-    cube's face, edge and corner directions instead."""
-    if n == 26:
-        d = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)
-                      if (a, b, c) != (0, 0, 0)], dtype=np.float64)
-        return d / np.linalg.norm(d, axis=1, keepdims=True)
-    i = np.arange(n) + 0.5
-    z = 1.0 - 2.0 * i / n
-    r = np.sqrt(np.maximum(0.0, 1.0 - z * z))
-    phi = np.pi * (1.0 + 5.0 ** 0.5) * i
-    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
 
 
 @dataclass
@@ -375,6 +389,7 @@ class EgomotionSolver(RotationSolver):
     """Rigid motion (w, v, per-patch inverse depth) of one window, initialised by the rotation solve."""
 
     method = "egomotion"
+    _patch_flow: PatchFlowSolver | None = None
 
     def _rho_max(self) -> float:
         """Inverse depth (per window, |v| = 1) whose translational flow reaches the canvas margin at the
@@ -479,14 +494,62 @@ class EgomotionSolver(RotationSolver):
             fun_value = float(res.fun)
         return omega, m, rho, prev_grid, its, fun_value
 
+    def _flow_solver(self) -> PatchFlowSolver:
+        if self._patch_flow is None:
+            c = self.config
+            self._patch_flow = PatchFlowSolver(self.shape, PatchFlowConfig(
+                patch_size=c.init_patch_size, eps=c.eps, canvas_margin_px=c.canvas_margin_px, tau_refs=c.tau_refs,
+                dither_seed=c.dither_seed))
+        return self._patch_flow
+
+    def _flow_start(self, events: Events, t0_s: float, t1_s: float, win: _Window, counter):
+        """(w, direction, per-patch inverse depth on the first depth grid, patch-flow iterations) from the
+        rigid fit to the window's patch flow (per window units), or None where that is not available."""
+        c = self.config
+        flow = self._flow_solver().solve(events, t0_s, t1_s)
+        counter[0] += flow.evaluations
+        if flow.status != "ok":
+            return None
+        h, w = self.shape
+        size = float(c.init_patch_size)
+        gh, gw = flow.patch_flow_px_per_s.shape[1:]
+        # events per patch of the patch-flow grid (the patch whose square holds the event)
+        cell = (np.minimum((events.y // size).astype(np.int64), gh - 1) * gw
+                + np.minimum((events.x // size).astype(np.int64), gw - 1))
+        keep = np.bincount(cell, minlength=gh * gw) >= c.init_min_events
+        if keep.sum() < 6:
+            return None
+        iy, ix = np.divmod(np.flatnonzero(keep), gw)
+        xc = np.minimum((ix + 0.5) * size - 0.5, w - 1.0)
+        yc = np.minimum((iy + 0.5) * size - 0.5, h - 1.0)
+        du = flow.patch_flow_px_per_s[0].ravel()[keep] * win.duration
+        dv = flow.patch_flow_px_per_s[1].ravel()[keep] * win.duration
+        fit = fit_rigid_to_flow(self.camera, xc, yc, du, dv, num_directions=c.init_directions)
+        # the first depth grid's inverse depths: the mean over the fitted points nearest each centre
+        grid = PatchGrid(self.shape, float(c.depth_patch_sizes[0]), "bilinear")
+        dh, dw = grid.grid_shape
+        dsize = grid.patch_size
+        owner = (np.clip(np.round((yc + 0.5) / dsize - 0.5), 0, dh - 1).astype(np.int64) * dw
+                 + np.clip(np.round((xc + 0.5) / dsize - 0.5), 0, dw - 1).astype(np.int64))
+        num = np.bincount(owner, np.maximum(fit.inverse_depth, 0.0), dh * dw)
+        cnt = np.bincount(owner, minlength=dh * dw)
+        rho = np.where(cnt > 0, num / np.maximum(cnt, 1), np.nan)
+        rho = np.where(np.isfinite(rho), rho, np.nanmedian(rho)).reshape(dh, dw)
+        return fit.omega, fit.direction, rho, flow.iterations
+
     def _solve(self, events: Events, t0_s: float, t1_s: float) -> EgomotionResult:
         start = time.perf_counter()
         win = self._prepare(events, t0_s, t1_s)
         if isinstance(win, str):
             return self._flagged(win, len(events), start, t0_s, t1_s)
         counter = [0]
-        omega, its = self._solve_rotation(win, counter)
-        omega, vel, rho, grid, its2 = self._solve_rigid(win, omega, counter)[:5]
+        init = self._flow_start(events, t0_s, t1_s, win, counter) if self.config.rigid_init == "flow" else None
+        if init is not None:
+            w0, d0, r0, its = init
+            omega, vel, rho, grid, its2 = self._rigid_levels(win, w0, d0, r0, counter)[:5]
+        else:
+            omega, its = self._solve_rotation(win, counter)
+            omega, vel, rho, grid, its2 = self._solve_rigid(win, omega, counter)[:5]
         full, xs, ys = self._full_loss(win)
         zero = np.zeros(xs.shape[0])
         before = full(zero, zero)

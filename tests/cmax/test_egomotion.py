@@ -82,7 +82,20 @@ def test_rotation_recovers_3d_rotation_from_zero_start():
     assert np.linalg.norm(r2.angular_velocity_rad_per_s - w_true) < 0.004
 
 
-def test_rigid_motion_direction_and_depth_order():
+# (rigid_init, bounds on the median and max direction error (deg), median w error (rad), median flow
+# AEE / mean flow), measured over dither seeds 0-4 on the box scene below.
+# One solve is a draw, and the objective's own minimum (L-BFGS started at the true motion ends there) is
+# ~24 deg off on this scene. The flow start (the rigid fit to the patch-flow solution is itself 12-17 deg
+# off) ends at that minimum every time: 23.5 / 21.1 / 23.1 / 21.3 / 24.2 deg, w error 0.012-0.020 rad,
+# flow AEE 0.19-0.24 of the mean flow. The sweep's start stops short of it by chance: 6.4 / 15.3 / 9.4 /
+# 22.5 / 13.5 deg, w error 0.003-0.007 rad, flow 0.21-0.24 (the configuration before the speed work:
+# 7.0 / 24.5 / 28.8 deg on seeds 0-2; an earlier bound of 15 deg on seed 0 alone held by the draw). On
+# the simulated driving sequence the flow start is the better one (cmax.egomotion.EgomotionConfig).
+RIGID_BOUNDS = {"flow": (26.0, 30.0, 0.025, 0.25), "sweep": (20.0, 35.0, 0.012, 0.25)}
+
+
+@pytest.mark.parametrize("init", sorted(RIGID_BOUNDS))
+def test_rigid_motion_direction_and_depth_order(init):
     # camera moving forward and sideways past a near box in front of a far wall: the parallax between
     # them tells translation from rotation (a single plane leaves that nearly ambiguous)
     w_true = np.array([0.005, 0.01, -0.01])
@@ -91,15 +104,9 @@ def test_rigid_motion_direction_and_depth_order():
     box = (abs(xx - 120) < 50) & (abs(yy - 90) < 40)
     rho = np.where(box, 0.12, 0.03)  # per window, |v| = 1 per window
     ev = _field_window(rigid_flow_dense(CAM, w_true, v_true, rho), seed=3)
-    # One solve is a draw: the direction moves by ~15 deg with the seed of the coordinate dither, and
-    # the objective's own minimum (L-BFGS started at the true motion ends there) is ~24 deg off on this
-    # scene. Measured over dither seeds 0-4: direction 6.4 / 15.3 / 9.4 / 22.5 / 13.5 deg, w error
-    # 0.003-0.007 rad, flow AEE 0.21-0.24 of the mean flow (the configuration before the speed work:
-    # 7.0 / 24.5 / 28.8 deg on seeds 0-2; the earlier bound of 15 deg on seed 0 alone held by the draw).
-    # So the test bounds the median of five seeds.
     angles, w_errors, flow_errors = [], [], []
     for seed in range(5):
-        r = EgomotionSolver(CAM, EgomotionConfig(dither_seed=seed)).solve(ev, 0.0, 1.0)
+        r = EgomotionSolver(CAM, EgomotionConfig(dither_seed=seed, rigid_init=init)).solve(ev, 0.0, 1.0)
         assert r.status == "ok"
         v = r.linear_velocity
         assert np.linalg.norm(v) == pytest.approx(1.0)
@@ -107,12 +114,17 @@ def test_rigid_motion_direction_and_depth_order():
         w_errors.append(np.linalg.norm(r.angular_velocity_rad_per_s - w_true))
         flow_aee, mean = _aee(r.flow_px_per_s, rigid_flow_dense(CAM, w_true, v_true, rho))
         flow_errors.append(flow_aee / mean)
-    assert np.median(angles) < 20.0  # measured 13.5 deg
-    assert max(angles) < 35.0  # measured 22.5 deg
-    assert np.median(w_errors) < 0.012  # measured 0.0046 rad
-    assert np.median(flow_errors) < 0.25  # measured 0.226
+    median_deg, max_deg, w_bound, flow_bound = RIGID_BOUNDS[init]
+    assert np.median(angles) < median_deg
+    assert max(angles) < max_deg
+    assert np.median(w_errors) < w_bound
+    assert np.median(flow_errors) < flow_bound
     extras = r.extra_arrays()
     assert extras["relative_inverse_depth"].shape == SHAPE and "inverse_depth" not in extras
+    # the inverse depth puts the box in front of the wall (true ratio 4; the 64 / 32 px bilinear depth
+    # grid blurs the box edges): measured box / wall median 1.29-1.65 (flow start), 1.19-2.56 (sweep)
+    d = extras["relative_inverse_depth"]
+    assert np.median(d[box]) > 1.1 * np.median(d[~box])
 
 
 def test_stereo_makes_speed_and_depth_metric():

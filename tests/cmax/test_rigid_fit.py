@@ -1,0 +1,75 @@
+"""The rigid fit to a flow field (the 6-DoF solver's start) on exact and noisy rigid fields."""
+
+import numpy as np
+import pytest
+
+from cmax.camera import PinholeCamera
+from cmax.motion_models import rotation_basis, translation_basis
+from cmax.rigid_fit import fit_rigid_to_flow
+
+SHAPE = (260, 346)
+CAM = PinholeCamera(226.0, 226.0, 173.0, 130.0, SHAPE)
+
+
+def _field(w, d, rho, x, y):
+    bu, bv = rotation_basis(CAM, x, y)
+    au, av = translation_basis(CAM, x, y)
+    return rho * (au @ d) + bu @ w, rho * (av @ d) + bv @ w
+
+
+def _angle_deg(a, b):
+    return float(np.degrees(np.arccos(np.clip(a @ b / np.linalg.norm(a) / np.linalg.norm(b), -1.0, 1.0))))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_exact_rigid_field_is_recovered(seed):
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(0, SHAPE[1] - 1, 300)
+    y = rng.uniform(0, SHAPE[0] - 1, 300)
+    w = rng.normal(0, 0.02, 3)
+    d = rng.normal(0, 1, 3)
+    d /= np.linalg.norm(d)
+    rho = rng.uniform(0.005, 0.05, 300)
+    fit = fit_rigid_to_flow(CAM, x, y, *_field(w, d, rho, x, y))
+    assert _angle_deg(fit.direction, d) < 0.1  # the sign too: the points lie in front of the camera
+    np.testing.assert_allclose(fit.omega, w, atol=2e-4)
+    np.testing.assert_allclose(fit.inverse_depth, rho, atol=2e-3)
+    assert fit.rms < 0.01
+
+
+def test_noisy_forward_motion_and_weights():
+    rng = np.random.default_rng(5)
+    x = rng.uniform(0, SHAPE[1] - 1, 400)
+    y = rng.uniform(0, SHAPE[0] - 1, 400)
+    w = np.array([0.002, -0.01, 0.001])
+    d = np.array([0.1, 0.05, 1.0]) / np.linalg.norm([0.1, 0.05, 1.0])
+    rho = rng.uniform(0.02, 0.1, 400)
+    du, dv = _field(w, d, rho, x, y)
+    du = du + rng.normal(0, 0.2, 400)
+    dv = dv + rng.normal(0, 0.2, 400)
+    fit = fit_rigid_to_flow(CAM, x, y, du, dv)
+    assert _angle_deg(fit.direction, d) < 3.0
+    # a corrupted half with zero weight leaves the fit to the clean half
+    bad = np.arange(400) < 200
+    du2 = np.where(bad, rng.normal(0, 5, 400), du)
+    weights = np.where(bad, 0.0, 1.0)
+    fit2 = fit_rigid_to_flow(CAM, x, y, du2, dv, weights)
+    assert _angle_deg(fit2.direction, d) < 4.0
+    assert _angle_deg(fit_rigid_to_flow(CAM, x, y, du2, dv).direction, d) > _angle_deg(fit2.direction, d)
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    (dict(n=5), "at least 6"),
+    (dict(weights=-1.0), "weights"),
+    (dict(nan=True), "finite"),
+])
+def test_bad_input(kwargs, match):
+    n = kwargs.get("n", 10)
+    x = np.linspace(0, 300, n)
+    y = np.linspace(0, 200, n)
+    du = np.zeros(n)
+    if kwargs.get("nan"):
+        du[0] = np.nan
+    weights = None if "weights" not in kwargs else np.full(n, kwargs["weights"])
+    with pytest.raises(ValueError, match=match):
+        fit_rigid_to_flow(CAM, x, y, du, np.zeros(n), weights)
