@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 from functools import partial
 from pathlib import Path
@@ -625,6 +626,14 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         return int(args.run(args))
+    except BrokenPipeError:
+        # the reader of our output went away (``cmax ... | head``): stop quietly, as other tools do; the
+        # interpreter's final flush of stdout would fail again, so point stdout at devnull first
+        try:
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        except (OSError, ValueError):  # stdout is not a file descriptor (captured in tests)
+            pass
+        return 141  # 128 + SIGPIPE, the shell's status for a process killed by a broken pipe
     except (CliError, *_INPUT_ERRORS) as exc:
         message = " ".join(str(exc).split()) or type(exc).__name__
         print(f"cmax: error: {message}", file=sys.stderr)

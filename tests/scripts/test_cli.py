@@ -114,6 +114,26 @@ def test_module_entry_point():
     assert done.returncode == 0 and "solve" in done.stdout
 
 
+def test_closed_pipe_stops_quietly(tmp_path):
+    # `cmax ... | head`: the reader leaves while cmax still writes. A stand-in `tables` command writes
+    # 10 MB into a pipe whose reader takes one byte and exits.
+    script = tmp_path / "pipe.py"
+    script.write_text(
+        "import sys\n"
+        "from scripts import cli\n"
+        "def run(args):\n"
+        "    for _ in range(100000):\n"
+        "        print('x' * 100)\n"
+        "    return 0\n"
+        "cli.COMMANDS = [(n, h, a, run if n == 'tables' else r) for n, h, a, r in cli.COMMANDS]\n"
+        "sys.exit(cli.main(['tables', 'unused']))\n")
+    done = subprocess.run(f"{sys.executable} {script} | head -c 1 > /dev/null; echo ${{PIPESTATUS[0]}}",
+                          shell=True, executable="/bin/bash", cwd=ROOT, capture_output=True, text=True,
+                          timeout=120)
+    assert done.stdout.strip() == "141", done.stderr
+    assert done.stderr == ""
+
+
 def test_solve_npz_by_time_with_figure(tmp_path, capsys):
     npz = _npz(tmp_path)
     out, fig = tmp_path / "r.h5", tmp_path / "fig.png"
