@@ -14,7 +14,8 @@ entry. Errors from bad input print one line ``cmax: error: ...`` and exit with s
 (:mod:`cmax.egomotion`, :mod:`cmax.stereo`): the result file gains ``angular_velocity_rad_per_s``,
 ``linear_velocity`` and ``relative_inverse_depth`` (monocular, |v| = 1) or metric ``inverse_depth``
 (stereo, from the right camera of the same MVSEC file), which ``cmax evaluate`` scores;
-``--flicker-filter [--flicker-hz HZ]`` drops flickering pixels' events first (:mod:`cmax.flicker`).
+``--flicker-filter [--flicker-hz HZ]`` drops flickering pixels' events first (:mod:`cmax.flicker`);
+``--rigid-init flow|sweep`` picks the start of the 6-DoF solve (:class:`cmax.egomotion.EgomotionConfig`).
 
 ``cmax evaluate --data D --gt G --pred RESULT.h5 --dt 1|4 [--protocol evflownet|standard] --out DIR``
 scores a result file against MVSEC ground truth (:func:`eval.evaluate.evaluate_flow`): writes
@@ -44,6 +45,7 @@ from pathlib import Path
 import numpy as np
 
 from cmax.driver import DriverError, InMemorySource, run_windows, windows_by_count, windows_by_time
+from cmax.egomotion import RIGID_INITS
 from cmax.events import EventsError, load_npz
 from cmax.mvsec import MvsecData, MvsecFormatError
 from cmax.patch_flow import PatchFlowConfig, solve_patch_flow
@@ -103,6 +105,9 @@ def _add_solve(p: argparse.ArgumentParser) -> None:
                    help="drop events of pixels firing periodically (flickering lights) before solving")
     p.add_argument("--flicker-hz", type=float, default=None, metavar="HZ",
                    help="the flicker frequency for --flicker-filter (default: detected per window)")
+    p.add_argument("--rigid-init", choices=RIGID_INITS, default=None,
+                   help="start of the 6-DoF solve (egomotion methods): flow (default: a rigid fit to the "
+                        "window's patch flow) or sweep (the rotation solve, then a plane sweep)")
 
 
 #: ``cmax solve --method`` choices.
@@ -138,7 +143,7 @@ def _egomotion_solver(args, source):
         camera_name = getattr(args, "camera", None) or "left"
         cam = PinholeCamera.from_calibration(stereo.right if camera_name == "right" else stereo.left)
         cam.check_sensor_size(source.sensor_size)
-        config = EgomotionConfig()
+        config = EgomotionConfig() if args.rigid_init is None else EgomotionConfig(rigid_init=args.rigid_init)
         attrs = {"solver": config.to_attrs(), "calibration_file": str(path.resolve())}
         if args.method == "rotation":
             solver = RotationSolver(cam, config)
@@ -186,6 +191,8 @@ def _check_solve_args(args) -> None:
         raise CliError("--out must not be the input file")
     if args.method == "patch" and args.calib is not None:
         raise CliError("--calib applies to the egomotion methods (--method rotation|egomotion|stereo-egomotion)")
+    if args.rigid_init is not None and args.method not in ("egomotion", "stereo-egomotion"):
+        raise CliError("--rigid-init applies to --method egomotion|stereo-egomotion")
     if args.flicker_hz is not None and not (math.isfinite(args.flicker_hz) and args.flicker_hz > 0):
         raise CliError(f"--flicker-hz must be a positive frequency, got {args.flicker_hz}")
     if args.flicker_hz is not None and not args.flicker_filter:

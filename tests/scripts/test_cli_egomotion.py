@@ -53,6 +53,13 @@ def test_egomotion_and_stereo_write_velocities_and_depth(sim, tmp_path, capsys):
     assert ok.any()
     np.testing.assert_allclose(np.linalg.norm(res.extras["linear_velocity"][ok], axis=1), 1.0)
     assert "relative_inverse_depth" in res.extras and "inverse_depth" not in res.extras
+    # the plane sweep's start instead, recorded in the file's solver settings
+    sweep = tmp_path / "sweep.h5"
+    rc, _, err = cli(capsys, "solve", sim["data"], "--out", sweep, "--method", "egomotion", "--calib",
+                     sim["camchain"], "--no-progress", "--frame-step", 6, "--rigid-init", "sweep")
+    assert rc == 0, err
+    assert read_result(sweep, load_flow=False).attrs["solver"]["rigid_init"] == "sweep"
+    assert res.attrs["solver"]["rigid_init"] == "flow"
     pred = tmp_path / "stereo.h5"
     rc, _, err = cli(capsys, "solve", sim["data"], "--out", pred, "--method", "stereo-egomotion", "--calib",
                      sim["calib_dir"], "--no-progress", "--frame-step", 6, "--flicker-filter")
@@ -78,4 +85,7 @@ def test_bad_input(sim, tmp_path, capsys):
     rc, _, err = cli(capsys, "solve", sim["data"], "--out", out, "--method", "rotation", "--calib",
                      sim["calib_dir"], "--flicker-hz", 120, "--no-progress")
     assert rc == 2 and "--flicker-hz needs --flicker-filter" in err
+    rc, _, err = cli(capsys, "solve", sim["data"], "--out", out, "--method", "rotation", "--calib",
+                     sim["calib_dir"], "--rigid-init", "sweep", "--no-progress")
+    assert rc == 2 and "--rigid-init applies to --method egomotion" in err
     assert not out.exists()
