@@ -34,12 +34,21 @@ Method (deterministic: no random start; the dither below is seeded):
    (measured) and the finer grid's L-BFGS was a third of the solve.
 6. **No motion.** A solution lowering the loss by less than ``min_improvement`` of its zero-flow
    value is replaced by zero flow.
+7. **Dense output.** The final grid's bilinear field, continued beyond the outermost patch centres
+   along their (limited) slope rather than held (``border_extrapolation``), and at motion boundaries
+   refined in 8 px blocks, each taking one of its four patch centres' flows where that scores better
+   on its events than the bilinear mix (``refine_block_px``): the bilinear ramp across a boundary
+   was the largest single error of the piecewise and object scenes. Where the patch flows are an
+   affine field up to noise and that field explains the events as well, it is the dense output
+   (``affine_max_residual_px``).
 """
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import asdict, dataclass, field
+from functools import lru_cache
 
 import numpy as np
 from scipy.optimize import minimize
@@ -104,6 +113,30 @@ class PatchFlowConfig:
     final_min_diff_px: the final grid's L-BFGS moves only the patches with a neighbour whose flow differs
         by more than this (px per window, either component; at motion boundaries) and their
         8-neighbours, on the events that depend on them (0: every patch, on all events).
+    refine_block_px, refine_min_diff_px, refine_min_gain: at a motion boundary the bilinear model ramps
+        from one side's flow to the other's over a patch (2.5-3 points of the piecewise scene's relative
+        AEE). The dense output is refined there in blocks of ``refine_block_px`` pixels (reduced to its
+        largest common divisor with ``patch_size / 2``, so that a block lies in one cell of four patch
+        centres; off for an odd ``patch_size``): in cells whose four
+        centres' flows differ by more than ``refine_min_diff_px`` (px per window, either component), a
+        block takes the flow of one of the four centres instead of their bilinear mix where that scores
+        ``refine_min_gain`` (relative) better on the block's own events (:mod:`cmax.patch_scores` of the
+        five fields on the final level's events near those cells). Only the dense output changes, not
+        the patch parameters nor the reported losses (0 disables it). About 4 ms per 30k-event window
+        with a boundary.
+    border_extrapolation: the bilinear model holds the outermost patch centres' flow out to the image
+        border (half a patch), where a rotation's field keeps changing: 2-3x the interior error there.
+        With this, the dense output and the final grid's patches that its L-BFGS leaves alone (the
+        coarser grid's field resampled) continue the outermost three centres' slope beyond them, limited
+        (minmod: a trend continues, noise or a turn does not). The L-BFGS levels keep the clamped model
+        (extrapolating there made the rotation scene worse, and could push events off the canvas).
+    affine_max_residual_px, affine_max_loss_increase: where the solved patch flows are an affine field
+        up to noise, the dense output is that field (least squares over the patches with at least
+        ``min_events_per_patch`` events): accepted when 90 % of those patches lie within
+        ``affine_max_residual_px`` (px per window) of it and its timestamp loss (the reported one) is at
+        most ``affine_max_loss_increase`` (relative) above the patch field's. A rotation's or a
+        translation's field is affine; per-patch noise and the border then average out (synthetic
+        rotation 5.5 -> 3.8 %). Only the dense output changes (``affine_max_residual_px`` = 0 disables it).
     """
 
     patch_size: int = 16
@@ -118,7 +151,7 @@ class PatchFlowConfig:
     canvas_margin_px: int = 48
     dither: tuple[float, ...] = (0.7, 0.7, 0.5, 0.5)
     dither_seed: int = 0
-    max_iter: tuple[int, ...] = (20, 20, 15, 12)
+    max_iter: tuple[int, ...] = (20, 20, 15, 10)
     ftol: float = 1e-6
     min_events: int = 100
     min_improvement: float = 0.05
@@ -135,6 +168,12 @@ class PatchFlowConfig:
     propagation_max_events: int = 15000
     propagation_min_diff_px: float = 2.0
     final_min_diff_px: float = 2.0
+    refine_block_px: int = 8
+    refine_min_gain: float = 0.02
+    refine_min_diff_px: float = 4.0
+    border_extrapolation: bool = True
+    affine_max_residual_px: float = 1.5
+    affine_max_loss_increase: float = 0.015
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:
@@ -162,6 +201,8 @@ class PatchFlowConfig:
             raise ValueError("canvas_margin_px must be > 0 (it also bounds the flow, px per window)")
         if self.search_range_px > self.canvas_margin_px:
             raise ValueError("search_range_px must not exceed canvas_margin_px")
+        if self.refine_block_px < 0 or not self.refine_min_diff_px >= 0:
+            raise ValueError("refine_block_px and refine_min_diff_px must be >= 0")
         if not (self.propagation_min_diff_px >= 0 and self.final_min_diff_px >= 0):
             raise ValueError("propagation_min_diff_px and final_min_diff_px must be >= 0")
 
@@ -290,6 +331,24 @@ class PatchFlowSolver:
         level.zero_loss = zero_loss
         return level
 
+    def _extrapolates(self, grid: PatchGrid) -> bool:
+        return self.config.border_extrapolation and grid.model == "bilinear"
+
+    def _resample(self, fine: PatchGrid, coarse: PatchGrid, coarse_params: np.ndarray) -> np.ndarray:
+        """Parameters on ``fine`` from ``coarse``'s: its field at ``fine``'s patch centres."""
+        if not self._extrapolates(coarse):
+            return fine.resample_from(coarse, coarse_params)
+        gh, gw = fine.grid_shape
+        cy = (np.arange(gh) + 0.5) * fine.patch_size - 0.5
+        cx = (np.arange(gw) + 0.5) * fine.patch_size - 0.5
+        return _field_on(coarse, coarse_params, cy, cx)
+
+    def _dense(self, grid: PatchGrid, params: np.ndarray) -> np.ndarray:
+        """The (2, H, W) field of ``grid``'s parameters at every pixel centre."""
+        if not self._extrapolates(grid):
+            return grid.dense(params)
+        return _dense_extrapolated(grid, params)
+
     def _objective(self, level: _Level, counter: list):
         c = self.config
         gshape = (2,) + level.grid.grid_shape
@@ -357,6 +416,122 @@ class PatchFlowSolver:
                        options={"maxiter": c.max_iter[level.index], "ftol": c.ftol, "gtol": 1e-10, "maxcor": 10})
         full[ai] = res.x
         return full.reshape(params.shape), int(res.nit)
+
+    def _refine_boundaries(self, level: _Level, events: Events, params: np.ndarray, dense: np.ndarray,
+                           counter: list) -> np.ndarray:
+        """The dense (2, H, W) field ``dense`` of the final grid's ``params`` with each
+        ``refine_block_px`` block at a motion boundary switched to one of its four patch centres' flows
+        where that scores better on the block's events (see ``PatchFlowConfig.refine_block_px``)."""
+        c = self.config
+        grid = level.grid
+        gh, gw = grid.grid_shape
+        if gh < 2 or gw < 2:
+            return dense
+        h, w = self.shape
+        bsz = _refine_block(c)
+        p = params.reshape(2, gh, gw)
+        # per cell of four centres (keyed by its first centre, as the sampler's idx[:, 0]): their spread
+        quad = np.stack([p[:, :-1, :-1], p[:, :-1, 1:], p[:, 1:, :-1], p[:, 1:, 1:]])  # (4, 2, gh-1, gw-1)
+        spread = np.zeros((gh, gw))
+        spread[:-1, :-1] = (quad.max(axis=0) - quad.min(axis=0)).max(axis=0)
+        cell_ok = spread.ravel() > c.refine_min_diff_px
+        if not cell_ok.any():
+            return dense
+        idx = level.sampler.idx  # (N, 4): the four centres of each event
+        eligible = cell_ok[idx[:, 0]]
+        # score on the eligible events and those of the patches around them (whose warped events share
+        # cells with them)
+        near = np.zeros((gh, gw), bool)
+        ok2 = cell_ok.reshape(gh, gw)
+        near[:-1, :-1] |= ok2[:-1, :-1]
+        near[:-1, 1:] |= ok2[:-1, :-1]
+        near[1:, :-1] |= ok2[:-1, :-1]
+        near[1:, 1:] |= ok2[:-1, :-1]
+        in_sel = _dilate(near).ravel()[idx[:, 0]]
+        sel = np.flatnonzero(in_sel)
+        sub = _subset(level, in_sel) if sel.size < idx.shape[0] else level
+        n = len(events)
+        stride = max(1, int(np.ceil(n / c.level_max_events[level.index]))) if c.level_max_events[level.index] else 1
+        ex = np.asarray(events.x[::stride], np.float64)[sel]
+        ey = np.asarray(events.y[::stride], np.float64)[sel]
+        bh, bw = -(-h // bsz), -(-w // bsz)
+        block = (np.clip(np.floor(ey / bsz).astype(np.int64), 0, bh - 1) * bw
+                 + np.clip(np.floor(ex / bsz).astype(np.int64), 0, bw - 1))
+        el = eligible[sel]
+        mark = np.zeros(bh * bw, bool)
+        mark[block[el]] = True
+        blocks = np.flatnonzero(mark)
+        nb = blocks.shape[0]
+        if nb == 0:
+            return dense
+        lut = np.full(bh * bw, nb, np.int64)  # the ineligible events are splatted, scored to a dropped slot
+        lut[blocks] = np.arange(nb)
+        owner = np.where(el, lut[block], nb)
+        si = idx[sel]
+        pf = p.reshape(2, gh * gw)
+        bu, bv = sub.sampler.flow(params)
+        u = np.vstack([pf[0][si].T, bu[None]])
+        v = np.vstack([pf[1][si].T, bv[None]])
+        scores = patch_scores(sub.x, sub.y, sub.tau, sub.pol, u * sub.scale, v * sub.scale, owner, nb + 1,
+                              (sub.loss.height, sub.loss.width), c.eps)[:, :nb]
+        counter[0] += 5
+        best = np.argmin(scores[:4], axis=0)
+        gain = scores[best, np.arange(nb)] < scores[4] * (1.0 - c.refine_min_gain)
+        if not gain.any():
+            return dense
+        # the chosen centre of each switched block, from the block's first pixel (a block lies in one cell)
+        gb = blocks[gain]
+        r0 = (gb // bw) * bsz
+        c0 = (gb % bw) * bsz
+        a = np.minimum(np.floor(np.clip((r0 + 0.5) / grid.patch_size - 0.5, 0, gh - 1)).astype(np.int64), gh - 2)
+        b = np.minimum(np.floor(np.clip((c0 + 0.5) / grid.patch_size - 0.5, 0, gw - 1)).astype(np.int64), gw - 2)
+        k = best[gain]
+        node = (a + k // 2) * gw + b + k % 2
+        new_u = np.full(bh * bw, np.nan)
+        new_v = np.full(bh * bw, np.nan)
+        new_u[gb] = pf[0][node]
+        new_v[gb] = pf[1][node]
+        pix = (np.arange(h) // bsz)[:, None] * bw + (np.arange(w) // bsz)[None, :]
+        mu = new_u[pix]
+        has = np.isfinite(mu)
+        out = dense.copy()
+        out[0][has] = mu[has]
+        out[1][has] = new_v[pix][has]
+        return out
+
+    def _affine_dense(self, grid: PatchGrid, events: Events, params: np.ndarray, report: _Level,
+                      loss_after: float) -> np.ndarray | None:
+        """The (2, H, W) affine field fitted to the patch flows, where it explains them (see
+        ``PatchFlowConfig.affine_max_residual_px``); else None."""
+        c = self.config
+        if not c.affine_max_residual_px > 0:
+            return None
+        gh, gw = grid.grid_shape
+        ps = grid.patch_size
+        x = np.asarray(events.x, np.float64)
+        y = np.asarray(events.y, np.float64)
+        cell = (np.clip(np.floor(y / ps), 0, gh - 1).astype(np.int64) * gw
+                + np.clip(np.floor(x / ps), 0, gw - 1).astype(np.int64))
+        used = np.bincount(cell, minlength=gh * gw) >= c.min_events_per_patch
+        if used.sum() < 6:
+            return None
+        cy, cx = np.meshgrid((np.arange(gh) + 0.5) * ps - 0.5, (np.arange(gw) + 0.5) * ps - 0.5, indexing="ij")
+        scale = float(max(self.shape))
+        design = np.stack([np.ones(used.sum()), cx.ravel()[used] / scale, cy.ravel()[used] / scale], axis=1)
+        p = params.reshape(2, gh * gw)[:, used]
+        coef = np.linalg.lstsq(design, p.T, rcond=None)[0]  # (3, 2)
+        resid = np.hypot(*(p - (design @ coef).T))
+        if np.quantile(resid, 0.9) > c.affine_max_residual_px:
+            return None
+        # the data must agree: the affine field's loss (per-event flows) within a margin of the patch field's
+        u = coef[0, 0] + (x * coef[1, 0] + y * coef[2, 0]) / scale
+        v = coef[0, 1] + (x * coef[1, 1] + y * coef[2, 1]) / scale
+        if float(report.time_loss(u, v, grad=False)) > loss_after * (1.0 + c.affine_max_loss_increase):
+            return None
+        h, w = self.shape
+        yy = np.arange(h, dtype=np.float64)[:, None] / scale
+        xx = np.arange(w, dtype=np.float64)[None, :] / scale
+        return np.stack([coef[0, k] + xx * coef[1, k] + yy * coef[2, k] for k in range(2)])
 
     def _patch_scores(self, level: _Level, u: np.ndarray, v: np.ndarray, owner: np.ndarray) -> np.ndarray:
         """Per-patch scores (K, num_patches) of K fields of per-event flows ``u, v`` (K, N), in
@@ -578,6 +753,7 @@ class PatchFlowSolver:
             level = levels[k]
             if k > 1 and _events_per_patch(level.grid, events) < c.min_events_per_patch:
                 break  # too few events to tell finer patches apart: keep the coarser field
+            coarser = params
             if k > 1:
                 params = level.grid.resample_from(levels[k - 1].grid, params)
                 if k in c.search_levels and c.search_steps >= 2:
@@ -585,13 +761,19 @@ class PatchFlowSolver:
                 if c.propagation_rounds > 0:
                     params = self._propagate(level, params, counter)
             if k == len(levels) - 1 and k > 1 and c.final_min_diff_px > 0:
+                kept = ~_dilate(_boundaries(params.reshape((2,) + level.grid.grid_shape), c.final_min_diff_px))
                 params, it = self._minimize_boundaries(level, params, counter)
+                if self._extrapolates(levels[k - 1].grid) and kept.any():
+                    # the patches the final L-BFGS does not move: the coarser field, extrapolated
+                    # beyond its outermost patch centres (resampled as above in the interior)
+                    ext = self._resample(level.grid, levels[k - 1].grid, coarser)
+                    params = np.where(kept[None], ext, params.reshape(ext.shape))
             else:
                 params, _, it = self._minimize(level, params, counter)
             iterations += it
             solved = level.grid
         if solved is not final_grid and solved.grid_shape != final_grid.grid_shape:
-            params = final_grid.resample_from(solved, params)
+            params = self._resample(final_grid, solved, params)
 
         u, v = report.sampler.flow(params)
         loss_after = float(report.time_loss(u, v, grad=False))
@@ -599,10 +781,25 @@ class PatchFlowSolver:
             # the motion does not explain the events better than no motion: report no motion
             params = np.zeros_like(params)
             loss_after = loss_before
-        dense = final_grid.dense(params) / duration
+        dense = self._dense(final_grid, params)
+        affine = self._affine_dense(final_grid, events, params, report, loss_after) if np.any(params) else None
+        if affine is not None:
+            dense = affine
+        elif (_refine_block(c) > 0 and final_grid.model == "bilinear" and solved is levels[-1].grid
+                and len(levels) > 2 and np.any(params)):
+            dense = self._refine_boundaries(levels[-1], events, params, dense, counter)
+        dense = dense / duration
         return FlowResult(float(t0_s), float(t1_s), dense.astype(np.float32),
                           (params / duration).astype(np.float32), loss_before, loss_after, iterations,
                           counter[0], time.perf_counter() - start, "ok", n)
+
+
+def _refine_block(config: PatchFlowConfig) -> int:
+    """The block size of the boundary refinement: ``refine_block_px`` reduced to a divisor of half the
+    patch size (a block edge then never crosses a row or column of patch centres); 0 = off."""
+    if config.refine_block_px <= 0 or config.patch_size % 2:
+        return 0
+    return math.gcd(int(config.refine_block_px), int(config.patch_size) // 2)
 
 
 def _boundaries(params: np.ndarray, threshold: float) -> np.ndarray:
@@ -617,6 +814,91 @@ def _boundaries(params: np.ndarray, threshold: float) -> np.ndarray:
     mask[1:] |= big_y
     mask[:-1] |= big_y
     return mask
+
+
+def _axis_matrix(c: np.ndarray, count: int) -> np.ndarray:
+    """(len(c), count) weights of the bilinear model along one axis at positions ``c`` in units of the
+    patch spacing (0 = the first centre), held constant beyond the outermost centres."""
+    c = np.clip(c, 0.0, count - 1.0)
+    a = np.zeros((c.shape[0], count))
+    rows = np.arange(c.shape[0])
+    if count < 2:
+        a[:, 0] = 1.0
+        return a
+    i0 = np.minimum(np.floor(c).astype(np.int64), count - 2)
+    f = c - i0
+    a[rows, i0] = 1.0 - f
+    a[rows, i0 + 1] = f
+    return a
+
+
+def _minmod(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smaller-magnitude of two slopes where they agree in sign, else 0 (a slope limiter)."""
+    return np.where(a * b > 0, np.sign(a) * np.minimum(np.abs(a), np.abs(b)), 0.0)
+
+
+def _border_terms(p: np.ndarray, cy: np.ndarray, cx: np.ndarray, ay: np.ndarray, ax: np.ndarray) -> np.ndarray:
+    """(2, len(cy), len(cx)): what the extrapolation adds to the clamped bilinear field of the (2, gh, gw)
+    ``p`` at the positions cy x cx (units of the patch spacing; ``ay``, ``ax``: :func:`_axis_matrix` of
+    them): beyond the outermost patch centres, the distance times the limited slope of the outermost
+    three centres (:func:`_minmod`: a linear trend continues, noise or a turn does not)."""
+    gh, gw = p.shape[1:]
+    out = np.zeros((2, cy.shape[0], cx.shape[0]))
+    if gw >= 3:
+        dx0 = np.minimum(cx, 0.0)  # < 0 before the first centre
+        dx1 = np.maximum(cx - (gw - 1), 0.0)  # > 0 after the last
+        left = _minmod(p[:, :, 1] - p[:, :, 0], p[:, :, 2] - p[:, :, 1])  # (2, gh) per row of centres
+        right = _minmod(p[:, :, -1] - p[:, :, -2], p[:, :, -2] - p[:, :, -3])
+        out += (left @ ay.T)[:, :, None] * dx0[None, None, :] + (right @ ay.T)[:, :, None] * dx1[None, None, :]
+    if gh >= 3:
+        dy0 = np.minimum(cy, 0.0)
+        dy1 = np.maximum(cy - (gh - 1), 0.0)
+        top = _minmod(p[:, 1] - p[:, 0], p[:, 2] - p[:, 1])  # (2, gw) per column of centres
+        bottom = _minmod(p[:, -1] - p[:, -2], p[:, -2] - p[:, -3])
+        out += (top @ ax.T)[:, None, :] * dy0[None, :, None] + (bottom @ ax.T)[:, None, :] * dy1[None, :, None]
+    return out
+
+
+def _field_on(grid: PatchGrid, params: np.ndarray, ys: np.ndarray, xs: np.ndarray) -> np.ndarray:
+    """(2, len(ys), len(xs)): the bilinear field of ``grid``'s (2, gh, gw) ``params`` at the pixel
+    positions ys x xs, extrapolated beyond the outermost patch centres (:func:`_border_terms`)."""
+    gh, gw = grid.grid_shape
+    p = np.asarray(params, np.float64).reshape(2, gh, gw)
+    cy = (np.asarray(ys, np.float64) + 0.5) / grid.patch_size - 0.5
+    cx = (np.asarray(xs, np.float64) + 0.5) / grid.patch_size - 0.5
+    ay, ax = _axis_matrix(cy, gh), _axis_matrix(cx, gw)
+    return np.stack([ay @ p[0] @ ax.T, ay @ p[1] @ ax.T]) + _border_terms(p, cy, cx, ay, ax)
+
+
+@lru_cache(maxsize=8)
+def _dense_axes(grid: PatchGrid):
+    """Per pixel row and column of ``grid``: the positions in units of the patch spacing, their
+    :func:`_axis_matrix`, and the ranges inside the outermost centres (the bands outside them)."""
+    h, w = grid.shape
+    gh, gw = grid.grid_shape
+    cy = (np.arange(h) + 0.5) / grid.patch_size - 0.5
+    cx = (np.arange(w) + 0.5) / grid.patch_size - 0.5
+    inside_y = np.flatnonzero((cy >= 0) & (cy <= gh - 1))
+    inside_x = np.flatnonzero((cx >= 0) & (cx <= gw - 1))
+    y0, y1 = (int(inside_y[0]), int(inside_y[-1]) + 1) if inside_y.size else (0, 0)
+    x0, x1 = (int(inside_x[0]), int(inside_x[-1]) + 1) if inside_x.size else (0, 0)
+    return cy, cx, _axis_matrix(cy, gh), _axis_matrix(cx, gw), (y0, y1), (x0, x1)
+
+
+def _dense_extrapolated(grid: PatchGrid, params: np.ndarray) -> np.ndarray:
+    """:func:`_field_on` at every pixel centre: ``grid.dense`` plus the border terms on the bands
+    beyond the outermost centres (the interior is ``grid.dense`` unchanged)."""
+    gh, gw = grid.grid_shape
+    out = grid.dense(params)
+    p = np.asarray(params, np.float64).reshape(2, gh, gw)
+    cy, cx, ay, ax, (y0, y1), (x0, x1) = _dense_axes(grid)
+    for cols in (slice(0, x0), slice(x1, None)):  # full-height bands left and right
+        if cx[cols].size:
+            out[:, :, cols] += _border_terms(p, cy, cx[cols], ay, ax[cols])
+    for rows in (slice(0, y0), slice(y1, None)):  # the rest of the bands at the top and bottom
+        if cy[rows].size and x1 > x0:
+            out[:, rows, x0:x1] += _border_terms(p, cy[rows], cx[x0:x1], ay[rows], ax[x0:x1])
+    return out
 
 
 def _dilate(mask: np.ndarray) -> np.ndarray:

@@ -65,17 +65,22 @@ def _volume_chunk(buf, x, y, t, p, start, stop, t0, t1, num_bins, height, width,
     w1s = np.empty(block)
     for b_start in range(start, stop, block):
         m = min(stop, b_start + block) - b_start
+        # the block's events as slices indexed from 0: with ``x[b_start + k]`` numba's negative-index
+        # wrap-around made LLVM gather the inputs element by element (this pass took twice as long)
+        xb = x[b_start:b_start + m]
+        yb = y[b_start:b_start + m]
+        tb = t[b_start:b_start + m]
+        pb = p[b_start:b_start + m]
         for k in range(m):
-            i = b_start + k
-            tstar = ((t[i] - t0) / duration) * last_bin
+            tstar = ((tb[k] - t0) / duration) * last_bin
             if split_polarity:
-                off = 0 if p[i] > 0 else num_bins * hw
+                off = 0 if pb[k] > 0 else num_bins * hw
                 w = 1.0
             else:
                 off = 0
-                w = float(p[i])
-            xf = float(x[i])
-            yf = float(y[i])
+                w = float(pb[k])
+            xf = float(xb[k])
+            yf = float(yb[k])
             b0f = np.floor(tstar)
             x0f = np.floor(xf)
             y0f = np.floor(yf)

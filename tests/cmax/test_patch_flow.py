@@ -65,12 +65,12 @@ def test_zero_motion_gives_zero_flow(solver, windows):
 
 
 # Issue targets: piecewise and rotational flow <= 5 %, an object over a background <= 10 %.
-# Measured with the default configuration (seeds 3 and 7): piecewise 6.0 / 6.3 %, rotation 6.9 / 5.1 %,
-# object 7.5 / 8.9 %; mean over seeds 0-7 (benchmarks/bench_solver.py --accuracy): translation 1.6 %,
-# piecewise 5.5 %, rotation 6.1 %, object 8.3 % (the configuration before the speed work: 1.3 / 6.0 /
-# 6.9 / 8.4 %; another dither seed moves these means by about 0.2). The first two bounds guard against
-# regressions until the target is met.
-@pytest.mark.parametrize("scene,bound", [("piecewise", 0.09), ("rotation", 0.09), ("object", 0.10)])
+# Measured with the default configuration (seeds 3 and 7): piecewise 4.9 / 5.4 %, rotation 4.8 / 3.3 %,
+# object 5.7 / 7.0 %; mean over seeds 0-7 (benchmarks/bench_solver.py --accuracy): translation 1.5 %,
+# piecewise 4.8 %, rotation 3.8 %, object 6.5 % (before the boundary refinement, the border
+# extrapolation, the affine output and 10 final iterations: 1.6 / 5.5 / 6.1 / 8.3 %; another dither
+# seed moves these means by about 0.2). The bounds are seed 3's figures plus about one point.
+@pytest.mark.parametrize("scene,bound", [("piecewise", 0.06), ("rotation", 0.06), ("object", 0.07)])
 def test_multi_motion_scenes_regression_bounds(solver, windows, scene, bound):
     win = windows[scene]
     result = solver.solve(win.events, win.t0_s, win.t1_s)
@@ -293,3 +293,79 @@ def test_final_level_moves_only_the_patches_at_motion_boundaries(windows):
     # a smooth field has no boundary: nothing to do
     smooth, iterations = solver._minimize_boundaries(level, np.broadcast_to(params[:, :, :1], params.shape).copy(), [0])
     assert iterations == 0 and np.all(smooth == params[:, :, :1])
+
+
+def test_boundary_refinement_changes_only_the_dense_output_and_helps(windows):
+    # seed 3, measured: piecewise 6.1 -> 4.9 %, object 7.6 -> 5.7 % with the refinement (blocks of 8 px)
+    for scene in ("piecewise", "object"):
+        win = windows[scene]
+        on = PatchFlowSolver(SHAPE).solve(win.events, win.t0_s, win.t1_s)
+        off = PatchFlowSolver(SHAPE, PatchFlowConfig(refine_block_px=0)).solve(win.events, win.t0_s, win.t1_s)
+        np.testing.assert_array_equal(on.patch_flow_px_per_s, off.patch_flow_px_per_s)
+        assert on.loss_after == off.loss_after
+        assert relative_aee(on, win) < relative_aee(off, win) - 0.005
+        # blocks changed only where the four patch centres around them differ (near the boundary)
+        changed = np.any(on.flow_px_per_s != off.flow_px_per_s, axis=0)
+        assert changed.any() and changed.mean() < 0.2
+    # a smooth field (one translation) is not refined
+    win = windows["translation"]
+    on = PatchFlowSolver(SHAPE).solve(win.events, win.t0_s, win.t1_s)
+    off = PatchFlowSolver(SHAPE, PatchFlowConfig(refine_block_px=0)).solve(win.events, win.t0_s, win.t1_s)
+    np.testing.assert_array_equal(on.flow_px_per_s, off.flow_px_per_s)
+    with pytest.raises(ValueError, match="refine_block_px"):
+        PatchFlowConfig(refine_block_px=-1)
+    from cmax.patch_flow import _refine_block
+
+    # the block never straddles a row or column of patch centres: a divisor of half the patch size
+    assert _refine_block(PatchFlowConfig()) == 8
+    assert _refine_block(PatchFlowConfig(patch_size=8)) == 4
+    assert _refine_block(PatchFlowConfig(patch_size=24)) == 4
+    assert _refine_block(PatchFlowConfig(patch_size=15)) == 0
+    assert _refine_block(PatchFlowConfig(refine_block_px=0)) == 0
+
+
+def test_border_extrapolation_of_the_dense_field():
+    from cmax.patch_flow import _dense_extrapolated, _field_on
+
+    rng = np.random.default_rng(0)
+    for size in (16.0, 32.0):
+        grid = PatchGrid(SHAPE, size, "bilinear")
+        gh, gw = grid.grid_shape
+        ys, xs = np.arange(SHAPE[0], dtype=float), np.arange(SHAPE[1], dtype=float)
+        cy = (np.arange(gh) + 0.5) * size - 0.5
+        cx = (np.arange(gw) + 0.5) * size - 0.5
+        # a linear field (a rotation) is reproduced exactly up to the image border
+        lin = np.stack([-0.08 * (cy[:, None] - 130.0) + 0.0 * cx, 0.08 * (cx[None, :] - 172.5) + 0.0 * cy[:, None]])
+        yy, xx = np.meshgrid(ys, xs, indexing="ij")
+        want = np.stack([-0.08 * (yy - 130.0), 0.08 * (xx - 172.5)])
+        np.testing.assert_allclose(_dense_extrapolated(grid, lin), want, atol=1e-12)
+        np.testing.assert_allclose(_field_on(grid, lin, ys, xs), want, atol=1e-12)
+        # between the outermost centres it is the clamped model; noise (slopes of both signs) is held
+        noise = rng.normal(size=(2, gh, gw))
+        dense = _dense_extrapolated(grid, noise)
+        np.testing.assert_allclose(dense, _field_on(grid, noise, ys, xs), atol=1e-12)
+        plain = grid.dense(noise)
+        inside = (slice(None), slice(int(np.ceil(cy[0])), int(cy[-1]) + 1), slice(int(np.ceil(cx[0])), int(cx[-1]) + 1))
+        np.testing.assert_allclose(dense[inside], plain[inside], atol=1e-12)
+        zig = np.zeros((2, gh, gw))
+        zig[:, :, ::2] = 1.0  # the outermost slopes disagree in sign: nothing is extrapolated
+        zig[:, ::2, :] += 1.0
+        np.testing.assert_allclose(_dense_extrapolated(grid, zig), grid.dense(zig), atol=1e-12)
+
+
+def test_affine_output_where_the_patch_flows_are_affine(windows):
+    # seed 3, measured: rotation 6.3 -> 4.8 % (translation 1.1 -> 1.0 %) with the affine dense output;
+    # the piecewise scene's patch flows are not affine: its output is unchanged
+    for scene, gain in (("rotation", 0.01), ("translation", 0.0), ("piecewise", None)):
+        win = windows[scene]
+        on = PatchFlowSolver(SHAPE).solve(win.events, win.t0_s, win.t1_s)
+        off = PatchFlowSolver(SHAPE, PatchFlowConfig(affine_max_residual_px=0.0)).solve(win.events, win.t0_s,
+                                                                                          win.t1_s)
+        np.testing.assert_array_equal(on.patch_flow_px_per_s, off.patch_flow_px_per_s)
+        if gain is None:
+            np.testing.assert_array_equal(on.flow_px_per_s, off.flow_px_per_s)
+            continue
+        assert relative_aee(on, win) < relative_aee(off, win) - gain
+        # an affine field: constant second differences
+        f = on.flow_px_per_s.astype(np.float64)
+        assert np.abs(np.diff(f, 2, axis=2)).max() < 1e-3 and np.abs(np.diff(f, 2, axis=1)).max() < 1e-3

@@ -155,3 +155,24 @@ def test_bad_input():
         event_volume(ev, 3, (H, W), t0_s=1.0, t1_s=1.0)
     with pytest.raises(ValueError, match="num_threads"):
         event_volume(ev, 3, (H, W), num_threads=0)
+
+
+@pytest.mark.parametrize("integer", [False, True])
+def test_many_blocks_match_naive(integer):
+    # more events than one block of the kernel (2048), not a multiple of it; integer coordinates take the
+    # fast two-add path, non-integer ones (and those outside the image) the general splat, interleaved
+    rng = np.random.default_rng(21)
+    n = 5000
+    x = rng.uniform(-1.5, W + 0.5, n)
+    y = rng.uniform(-1.5, H + 0.5, n)
+    if integer:
+        r = rng.random(n) < 0.9  # 90 % on integer coordinates, the rest not
+        x[r], y[r] = np.round(x[r]), np.round(y[r])
+    t = np.sort(rng.uniform(0.0, 0.05, n))
+    p = rng.choice([-1, 1], n)
+    ev = from_arrays(x, y, t, p)
+    for split in (False, True):
+        got = event_volume(ev, 5, (H, W), split_polarity=split)
+        want = naive.event_volume(ev.x, ev.y, ev.t, ev.p, 5, H, W, split_polarity=split)
+        np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-5)
+    assert np.abs(event_volume(ev, 5, (H, W))).sum() > 100
