@@ -86,7 +86,7 @@ def test_rotation_recovers_3d_rotation_from_zero_start():
 # AEE / mean flow), measured over dither seeds 0-4 on the box scene below.
 # One solve is a draw, and the objective's own minimum (L-BFGS started at the true motion ends there) is
 # ~24 deg off on this scene. The flow start (the rigid fit to the patch-flow solution is itself 12-17 deg
-# off) ends at that minimum every time: 23.5 / 21.1 / 23.1 / 21.3 / 24.2 deg, w error 0.012-0.020 rad,
+# off) ends at that minimum every time: 22.2 / 21.9 / 22.3 / 24.5 / 24.6 deg, w error 0.017-0.019 rad,
 # flow AEE 0.19-0.24 of the mean flow. The sweep's start stops short of it by chance: 6.4 / 15.3 / 9.4 /
 # 22.5 / 13.5 deg, w error 0.003-0.007 rad, flow 0.21-0.24 (the configuration before the speed work:
 # 7.0 / 24.5 / 28.8 deg on seeds 0-2; an earlier bound of 15 deg on seed 0 alone held by the draw). On
@@ -122,7 +122,7 @@ def test_rigid_motion_direction_and_depth_order(init):
     extras = r.extra_arrays()
     assert extras["relative_inverse_depth"].shape == SHAPE and "inverse_depth" not in extras
     # the inverse depth puts the box in front of the wall (true ratio 4; the 64 / 32 px bilinear depth
-    # grid blurs the box edges): measured box / wall median 1.29-1.65 (flow start), 1.19-2.56 (sweep)
+    # grid blurs the box edges): measured box / wall median 1.21-1.59 (flow start), 1.19-2.56 (sweep)
     d = extras["relative_inverse_depth"]
     assert np.median(d[box]) > 1.1 * np.median(d[~box])
 
