@@ -567,6 +567,45 @@ def _run_predict(args) -> int:
     return 0
 
 
+# -- baseline -----------------------------------------------------------------------------------------------
+
+def _add_baseline(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--like", required=True, metavar="RESULT.h5",
+                   help="result file whose windows the baseline takes (e.g. cmax predict --model egodepth)")
+    p.add_argument("--train-gt", required=True, nargs="+", metavar="GT",
+                   help="*_gt.hdf5 of the training sequences: their mean depth and mean camera velocity")
+    p.add_argument("--calib", required=True, metavar="DIR_or_YAML",
+                   help="rectified calibration of the --like result's camera (for the baseline's flow)")
+    p.add_argument("--out", required=True, metavar="BASE.h5", help="result file to write")
+
+
+def _run_baseline(args) -> int:
+    from cmax.camera import CameraError, PinholeCamera
+    from cmax.result_file import write_result
+    from eval.baselines import egodepth_baseline, training_statistics
+    from eval.calibration import CalibrationError, read_camchain
+    from eval.mvsec_gt import MvsecGTError
+
+    if Path(args.out).resolve() == Path(args.like).resolve():
+        raise CliError("--out must not be the --like file")
+    like = read_result(args.like)
+    path = _camchain_path(args.calib)
+    try:
+        stereo = read_camchain(path)
+        cam = PinholeCamera.from_calibration(stereo.right if like.attrs.get("camera") == "right" else stereo.left)
+        stats = training_statistics(args.train_gt)
+        base = egodepth_baseline(like, stats, cam)
+    except (CameraError, CalibrationError) as exc:
+        raise CliError(f"--calib {path}: {exc}") from exc
+    except MvsecGTError as exc:
+        raise CliError(f"--train-gt: {exc}") from exc
+    out = write_result(args.out, base)
+    v = stats.mean_velocity_m_per_s
+    print(f"cmax baseline: {len(base)} windows, depth {stats.mean_depth_m:.3f} m, velocity "
+          f"({v[0]:.3f}, {v[1]:.3f}, {v[2]:.3f}) m/s, no rotation -> {out}")
+    return 0
+
+
 # -- demo ---------------------------------------------------------------------------------------------------
 
 def _add_demo(p: argparse.ArgumentParser) -> None:
@@ -608,6 +647,8 @@ COMMANDS = [
     ("train", "train the flow network without labels (checkpoints, metrics.csv, --resume)", _add_train, _run_train),
     ("predict", "flow of a trained network on the frame windows of an MVSEC file (a result file)", _add_predict,
      _run_predict),
+    ("baseline", "constant-depth / zero-rotation / mean-translation baseline on a result's windows",
+     _add_baseline, _run_baseline),
 ]
 """``(name, one-line help, add_arguments(parser), run(args) -> exit status)`` of each subcommand."""
 

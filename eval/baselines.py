@@ -1,0 +1,98 @@
+"""Trivial baselines of egomotion and depth, as result files on another result's windows.
+
+The learned-egomotion issue scores the network against a **constant-depth** baseline (every pixel at
+the mean GT depth of the training sequences) and a **zero-rotation / mean-translation** baseline (no
+rotation, and the mean GT camera velocity of the training sequences in the camera frame). Both are
+written here as one result file with the windows of a given result (so that ``cmax evaluate`` scores
+them on exactly the same windows): ``angular_velocity_rad_per_s`` = 0, ``linear_velocity`` = the mean
+velocity (m/s), ``depth_m`` = the mean depth, and the dense flow of that motion
+(:class:`cmax.motion_models.DenseRigidBasis`).
+
+Training statistics (:func:`training_statistics`): the mean over every valid GT depth pixel (finite,
+> 0) of every depth frame, and the mean over every pair of consecutive GT poses of the relative
+translation (in the earlier camera's frame) divided by their time step.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from cmax.camera import PinholeCamera
+from cmax.motion_models import DenseRigidBasis
+from cmax.result_file import SolveResult
+
+from .metrics import relative_pose
+from .mvsec_gt import MvsecGT, MvsecGTError
+
+__all__ = ["TrainingStatistics", "egodepth_baseline", "training_statistics"]
+
+
+@dataclass(frozen=True)
+class TrainingStatistics:
+    """``mean_depth_m`` (valid GT pixels), ``mean_velocity_m_per_s`` (3,) in the camera frame, and how
+    many depth pixels / pose pairs they average."""
+
+    mean_depth_m: float
+    mean_velocity_m_per_s: np.ndarray
+    n_depth_pixels: int
+    n_pose_pairs: int
+
+
+def training_statistics(gt_paths: Sequence) -> TrainingStatistics:
+    """Mean GT depth and mean camera velocity over the ``*_gt.hdf5`` files of the training sequences.
+
+    Raises:
+        MvsecGTError: a file without depth or pose, or no valid depth pixel / pose pair at all.
+    """
+    if not gt_paths:
+        raise MvsecGTError("training_statistics needs at least one GT file")
+    depth_sum, depth_n = 0.0, 0
+    vel_sum, vel_n = np.zeros(3), 0
+    for path in gt_paths:
+        with MvsecGT(path) as gt:
+            for key in ("depth_image_rect", "pose"):
+                if not gt.has(key):
+                    raise MvsecGTError(f"{path}: no GT {key} (the baseline needs depth frames and poses)")
+            for j in range(gt.n_depth):
+                d = np.asarray(gt.depth(j), np.float64)
+                with np.errstate(invalid="ignore"):
+                    d = d[np.isfinite(d) & (d > 0)]
+                depth_sum += float(d.sum())
+                depth_n += int(d.size)
+            ts, poses = gt.pose_ts, gt.poses()
+            if ts.size >= 2:
+                rel = relative_pose(poses[:-1], poses[1:])
+                vel_sum += (rel[:, :3, 3] / np.diff(ts)[:, None]).sum(axis=0)
+                vel_n += ts.size - 1
+    if depth_n == 0 or vel_n == 0:
+        raise MvsecGTError(f"no valid GT depth pixel ({depth_n}) or pose pair ({vel_n}) in {list(map(str, gt_paths))}")
+    return TrainingStatistics(depth_sum / depth_n, vel_sum / vel_n, depth_n, vel_n)
+
+
+def egodepth_baseline(like: SolveResult, stats: TrainingStatistics, camera: PinholeCamera) -> SolveResult:
+    """The constant-depth, zero-rotation / mean-translation baseline on the windows of ``like`` (see the
+    module docstring); windows that are not ``ok`` in ``like`` keep their status and get NaN motion."""
+    h, w = like.sensor_size
+    camera.check_sensor_size((h, w))
+    k = len(like)
+    ok = like.ok
+    v = np.asarray(stats.mean_velocity_m_per_s, np.float64)
+    flow = DenseRigidBasis(camera).flow(np.zeros(3), v, 1.0 / stats.mean_depth_m).astype(np.float32)
+    flows = np.zeros((k, 2, h, w), np.float32)
+    flows[ok] = flow
+    ang = np.where(ok[:, None], 0.0, np.nan) * np.ones((k, 3))
+    lin = np.where(ok[:, None], v[None, :], np.nan)
+    depth = np.where(ok[:, None, None], np.float32(stats.mean_depth_m), np.float32(np.nan)) * np.ones(
+        (k, h, w), np.float32)
+    attrs = {**like.attrs, "baseline_of": like.attrs.get("method"),
+             "method": "constant-depth / mean-translation baseline",
+             "baseline": {"mean_depth_m": stats.mean_depth_m, "mean_velocity_m_per_s": v.tolist(),
+                          "n_depth_pixels": stats.n_depth_pixels, "n_pose_pairs": stats.n_pose_pairs},
+             "linear_velocity_unit": "m/s"}
+    return replace(like, flow_px_per_s=flows, loss_before=np.full(k, np.nan), loss_after=np.full(k, np.nan),
+                   seconds=np.zeros(k), iterations=np.zeros(k, np.int64),
+                   extras={"angular_velocity_rad_per_s": ang, "linear_velocity": lin, "depth_m": depth},
+                   attrs=attrs)

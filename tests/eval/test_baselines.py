@@ -1,0 +1,85 @@
+"""The constant-depth / zero-rotation / mean-translation baseline (eval.baselines, cmax baseline)."""
+
+import numpy as np
+import pytest
+
+from cmax.camera import PinholeCamera
+from cmax.motion_models import rigid_flow_dense
+from cmax.result_file import SolveResult, read_result, write_result
+from eval.baselines import egodepth_baseline, training_statistics
+from eval.mvsec_gt import MvsecGTError, write_mvsec_gt
+from scripts.cli import main
+
+H, W = 12, 16
+CAM = PinholeCamera(20.0, 20.0, 7.5, 5.5, (H, W))
+
+
+def _gt(path, speed, depth, rng):
+    ts = np.linspace(0.0, 1.0, 11)
+    poses = np.tile(np.eye(4), (ts.size, 1, 1))
+    poses[:, 2, 3] = speed * ts  # forward along the camera's z, no rotation
+    poses[:, 0, 3] = 0.1 * speed * ts
+    d = np.full((3, H, W), depth, np.float64) + rng.normal(0, 0.01, (3, H, W))
+    d[0, 0, :4] = np.nan  # missing GT is skipped
+    d[1, 1, :2] = 0.0
+    return write_mvsec_gt(path, depth_image_rect=d, depth_image_rect_ts=np.array([0.0, 0.5, 1.0]), pose=poses,
+                          pose_ts=ts, flow_dist=np.zeros((2, 2, H, W)), flow_dist_ts=np.array([0.0, 1.0]))
+
+
+def _like(k=3):
+    return SolveResult(t0_s=np.arange(k) * 0.1, t1_s=np.arange(k) * 0.1 + 0.1,
+                       flow_px_per_s=np.ones((k, 2, H, W), np.float32), loss_before=np.ones(k),
+                       loss_after=np.ones(k), seconds=np.ones(k), iterations=np.ones(k, np.int64),
+                       num_events=np.full(k, 100), status=("ok", "too_few_events", "ok")[:k], sensor_size=(H, W),
+                       event_i0=np.arange(k), event_i1=np.arange(k) + 1, attrs={"method": "net", "dt_frames": 1})
+
+
+def test_statistics_and_baseline(tmp_path):
+    rng = np.random.default_rng(0)
+    a = _gt(tmp_path / "a_gt.hdf5", 2.0, 4.0, rng)
+    b = _gt(tmp_path / "b_gt.hdf5", 4.0, 8.0, rng)
+    stats = training_statistics([a, b])
+    # pixels: a and b have the same count of valid pixels, so the mean is their average
+    assert stats.mean_depth_m == pytest.approx(6.0, abs=0.01)
+    np.testing.assert_allclose(stats.mean_velocity_m_per_s, [0.3, 0.0, 3.0], atol=1e-9)
+    assert stats.n_pose_pairs == 20 and stats.n_depth_pixels == 2 * (3 * H * W - 6)
+    base = egodepth_baseline(_like(), stats, CAM)
+    ok = base.ok
+    assert list(base.status) == ["ok", "too_few_events", "ok"]
+    np.testing.assert_array_equal(base.extras["angular_velocity_rad_per_s"][ok], 0.0)
+    np.testing.assert_allclose(base.extras["linear_velocity"][ok], [[0.3, 0.0, 3.0]] * 2, atol=1e-9)
+    np.testing.assert_allclose(base.extras["depth_m"][ok], stats.mean_depth_m, rtol=1e-6)
+    assert np.all(np.isnan(base.extras["depth_m"][~ok])) and np.all(base.flow_px_per_s[~ok] == 0)
+    expected = rigid_flow_dense(CAM, np.zeros(3), stats.mean_velocity_m_per_s, 1.0 / stats.mean_depth_m)
+    np.testing.assert_allclose(base.flow_px_per_s[0], expected, rtol=1e-5, atol=1e-6)
+    assert base.attrs["baseline_of"] == "net" and base.attrs["linear_velocity_unit"] == "m/s"
+
+
+def test_missing_gt_is_an_error(tmp_path):
+    with pytest.raises(MvsecGTError, match="at least one"):
+        training_statistics([])
+
+
+def test_cli(tmp_path, capsys):
+    rng = np.random.default_rng(1)
+    gt = _gt(tmp_path / "a_gt.hdf5", 2.0, 5.0, rng)
+    like = write_result(tmp_path / "like.h5", _like())
+    calib = tmp_path / "camchain-test.yaml"
+    calib.write_text(
+        "cam0:\n  resolution: [16, 12]\n  projection_matrix: [[20.0, 0, 7.5, 0], [0, 20.0, 5.5, 0], [0, 0, 1, 0]]\n"
+        "  intrinsics: [20.0, 20.0, 7.5, 5.5]\n  distortion_model: equidistant\n"
+        "  distortion_coeffs: [0, 0, 0, 0]\n  camera_model: pinhole\n"
+        "cam1:\n  resolution: [16, 12]\n  projection_matrix: [[20.0, 0, 7.5, -2.0], [0, 20.0, 5.5, 0], [0, 0, 1, 0]]\n"
+        "  intrinsics: [20.0, 20.0, 7.5, 5.5]\n  distortion_model: equidistant\n"
+        "  distortion_coeffs: [0, 0, 0, 0]\n  camera_model: pinhole\n"
+        "  T_cn_cnm1: [[1, 0, 0, -0.1], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]\n")
+    out = tmp_path / "base.h5"
+    rc = main(["baseline", "--like", str(like), "--train-gt", str(gt), "--calib", str(calib), "--out", str(out)])
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
+    assert "depth 5.000 m" in captured.out
+    r = read_result(out)
+    np.testing.assert_allclose(r.extras["depth_m"][0], 5.0, atol=0.01)
+    rc = main(["baseline", "--like", str(like), "--train-gt", str(tmp_path / "none_gt.hdf5"), "--calib", str(calib),
+               "--out", str(tmp_path / "b2.h5")])
+    assert rc == 2 and "none_gt.hdf5" in capsys.readouterr().err
