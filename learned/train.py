@@ -746,15 +746,26 @@ def export_checkpoint(checkpoint: str | os.PathLike, out: str | os.PathLike) -> 
     """A weights-only copy of a training checkpoint (model, architecture, config, step; no optimiser,
     scheduler or RNG state: about a third of the size), loadable by :func:`learned.predict.predict` but
     not resumable. File paths in the config are reduced to their names (the copy is meant to travel).
-    Written atomically; returns ``out``."""
-    ckpt = load_checkpoint(checkpoint)
+    Written atomically; returns ``out``. Either network's checkpoint (the egomotion + depth one keeps its
+    ``cameras``)."""
+    try:
+        ckpt = load_checkpoint(checkpoint)
+    except CheckpointError as first:
+        from .train_egodepth import load_egodepth_checkpoint
+
+        try:
+            ckpt = load_egodepth_checkpoint(checkpoint)
+        except CheckpointError:
+            raise first from None
     config = dict(ckpt["config"])
     for key in ("val_data", "val_gt"):
         if config.get(key):
             config[key] = Path(config[key]).name
     if config.get("teacher_files"):
         config["teacher_files"] = [Path(t).name for t in config["teacher_files"]]
-    slim = {k: ckpt[k] for k in ("format", "model", "arch", "step") if k in ckpt}
+    if config.get("calib"):  # the egomotion + depth network's calibration (its cameras travel in the file)
+        config["calib"] = Path(config["calib"]).name
+    slim = {k: ckpt[k] for k in ("format", "model", "arch", "step", "cameras") if k in ckpt}
     slim.update(config=config, epoch=ckpt.get("epoch"), exported_from=Path(checkpoint).name, resumable=False)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -70,13 +70,22 @@ def test_cli_train_and_predict_egodepth(trained, tmp_path, capsys):
     cfg.write_text('[train]\nnum_events = 800\ncrop = [48, 64]\nnum_bins = 5\nbatch_size = 2\nsteps = 1\n'
                    'census_window = 3\n')
     run = tmp_path / "run"
+    slim = tmp_path / "slim.pt"
     assert main(["train", "--model", "egodepth", "--data", str(seq["data"]), "--out", str(run), "--config", str(cfg),
-                 "--calib", str(seq["calib_dir"]), "--no-progress"]) == 0
+                 "--calib", str(seq["calib_dir"]), "--no-progress", "--export", str(slim)]) == 0
     assert (run / "checkpoint.pt").is_file()
     out = tmp_path / "pred.h5"
     assert main(["predict", "--model", "egodepth", "--checkpoint", str(run / "checkpoint.pt"), "--data",
                  str(seq["data"]), "--dt", "1", "--out", str(out), "--no-progress"]) == 0
-    assert "depth_m" in read_result(out, load_flow=False).extras
+    full = read_result(out)
+    assert "depth_m" in full.extras
+    # the weights-only copy keeps the cameras (no --calib needed) and predicts the same
+    assert slim.stat().st_size < 0.6 * (run / "checkpoint.pt").stat().st_size
+    assert main(["predict", "--model", "egodepth", "--checkpoint", str(slim), "--data", str(seq["data"]), "--dt",
+                 "1", "--out", str(tmp_path / "slim.h5"), "--no-progress"]) == 0
+    copy = read_result(tmp_path / "slim.h5")
+    np.testing.assert_array_equal(copy.extras["depth_m"], full.extras["depth_m"])
+    np.testing.assert_array_equal(copy.flow_px_per_s, full.flow_px_per_s)
     capsys.readouterr()
     assert main(["predict", "--checkpoint", str(ckpt), "--data", str(seq["data"]), "--dt", "1", "--out",
                  str(tmp_path / "flow.h5"), "--no-progress"]) == 2
