@@ -12,7 +12,8 @@ Windows and network input: as :mod:`learned.predict` (grayscale frame ``i`` to `
   cropped back (the disparity decoder is fully convolutional and its scale is fixed in px), so that
   depth and flow cover every pixel;
 * ``depth_m`` (H, W) = ``f b / d`` with the camera's ``f = fx`` and baseline ``b`` (the checkpoint's
-  training cameras, or ``calib``);
+  training cameras, or ``calib``); inf where the disparity is 0 (``cmax evaluate`` counts such frames
+  as non-finite predictions);
 * ``flow_px_per_s`` (2, H, W): the rigid flow of that depth and pose
   (:func:`learned.egodepth_geometry.flow_from_disparity_pose`, px per bin) times
   ``(B - 1) / (t_N - t_0)``;
@@ -147,7 +148,8 @@ def predict_egodepth(checkpoint: str | os.PathLike, data_file: str | os.PathLike
                         span = tn1 - tn0
                         extras["angular_velocity_rad_per_s"] = rotation_matrix_to_rotvec(r_rel)[0] / span
                         extras["linear_velocity"] = t_rel[0] / span
-                        extras["depth_m"] = (cam.fx * baseline / disp[0, 0].numpy()).astype(np.float32)
+                        with np.errstate(divide="ignore"):  # zero disparity: infinite depth (scored as such)
+                            extras["depth_m"] = (cam.fx * baseline / disp[0, 0].numpy()).astype(np.float32)
                         extras["pose_euler_rad"] = pose[0, :3].numpy()
                         extras["pose_translation_m"] = pose[0, 3:].numpy()
                 writer.write(k, network_record(t0, t1, e0, e1, flow, status, start, extras))
