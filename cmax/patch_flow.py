@@ -33,7 +33,9 @@ Method (deterministic: no random start; the dither below is seeded):
    optimised, on their own events: where the field is smooth the coarser grid's solution is as good
    (measured) and the finer grid's L-BFGS was a third of the solve.
 6. **No motion.** A solution lowering the loss by less than ``min_improvement`` of its zero-flow
-   value is replaced by zero flow.
+   value is replaced by zero flow. Where a full-resolution level before the final one already ends
+   worse than zero flow (``no_motion_exit_ratio``), the finer levels are skipped and no motion is
+   reported.
 7. **Dense output.** The final grid's bilinear field, continued beyond the outermost patch centres
    along their (limited) slope rather than held (``border_extrapolation``), and at motion boundaries
    refined in 8 px blocks, each taking one of its four patch centres' flows where that scores better
@@ -51,6 +53,7 @@ from dataclasses import asdict, dataclass, field
 from functools import lru_cache
 
 import numpy as np
+from numba import njit
 from scipy.optimize import minimize
 from threadpoolctl import ThreadpoolController
 
@@ -113,6 +116,17 @@ class PatchFlowConfig:
     final_min_diff_px: the final grid's L-BFGS moves only the patches with a neighbour whose flow differs
         by more than this (px per window, either component; at motion boundaries) and their
         8-neighbours, on the events that depend on them (0: every patch, on all events).
+    final_context_rings: the final grid's boundary L-BFGS evaluates the loss on the events whose four
+        bilinear patches include an active patch or one within this many rings (8-neighbourhoods) of
+        them. 0 (the default): the events whose flow depends on an active parameter (they reach up to
+        one patch spacing beyond the active patches); 1 (before 11:00 UTC, 2026-12-13) evaluated about
+        20 % more events at that level for no accuracy gain (means of seeds 0-7 within 0.03 points).
+    no_motion_exit_ratio: after the L-BFGS of an intermediate grid (not the first nor the final one; the
+        32 px grid by default), if its data term (objective less smoothness) is at least this times its
+        zero-flow loss, the finer levels are skipped and no motion is reported (the final answer would
+        fail ``min_improvement`` anyway). Measured there: the static scene 1.14-1.15 (its solve about
+        35 % faster), the bundled recording's 79 30 ms windows at most 0.98 (those above 0.95 end as no
+        motion by ``min_improvement``), the moving scenes 0.6-0.7. 0 disables it.
     refine_block_px, refine_min_diff_px, refine_min_gain: at a motion boundary the bilinear model ramps
         from one side's flow to the other's over a patch (2.5-3 points of the piecewise scene's relative
         AEE). The dense output is refined there in blocks of ``refine_block_px`` pixels (reduced to its
@@ -174,6 +188,8 @@ class PatchFlowConfig:
     border_extrapolation: bool = True
     affine_max_residual_px: float = 1.5
     affine_max_loss_increase: float = 0.015
+    final_context_rings: int = 0
+    no_motion_exit_ratio: float = 1.05
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:
@@ -205,6 +221,8 @@ class PatchFlowConfig:
             raise ValueError("refine_block_px and refine_min_diff_px must be >= 0")
         if not (self.propagation_min_diff_px >= 0 and self.final_min_diff_px >= 0):
             raise ValueError("propagation_min_diff_px and final_min_diff_px must be >= 0")
+        if self.final_context_rings < 0 or not self.no_motion_exit_ratio >= 0:
+            raise ValueError("final_context_rings and no_motion_exit_ratio must be >= 0")
 
     def to_attrs(self) -> dict:
         """Flat dict of plain values, for HDF5 attributes."""
@@ -358,9 +376,9 @@ class PatchFlowSolver:
             counter[0] += 1
             loss, grad = level.field_loss(theta)
             if c.smooth_weight > 0 and npatch > 1:
-                s, gs = charbonnier_smoothness(theta.reshape(gshape), c.smooth_eps, c.smooth_weight / npatch)
-                loss += s
-                grad += gs.ravel()
+                # adds the smoothness gradient to ``grad`` in place (charbonnier_smoothness, one numba call)
+                loss += _smoothness_into(theta.reshape(gshape), c.smooth_eps, c.smooth_weight / npatch,
+                                         grad.reshape(gshape))
             return loss, grad
 
         return fun
@@ -376,13 +394,27 @@ class PatchFlowSolver:
                                 "maxcor": 10})
         return res.x.reshape((2,) + level.grid.grid_shape), float(res.fun), int(res.nit)
 
+    def _no_motion(self, level: _Level, params: np.ndarray, fun: float) -> bool:
+        """Whether ``level``'s L-BFGS solution (objective ``fun``) explains its events worse than zero flow
+        by ``no_motion_exit_ratio``: its data term (``fun`` less the smoothness) against the level's
+        zero-flow loss."""
+        c = self.config
+        if not c.no_motion_exit_ratio > 0:
+            return False
+        npatch = params.size // 2
+        smooth = 0.0
+        if c.smooth_weight > 0 and npatch > 1:
+            smooth = charbonnier_smoothness(params.reshape((2,) + level.grid.grid_shape), c.smooth_eps,
+                                            c.smooth_weight / npatch)[0]
+        return fun - smooth >= level.zero_loss * c.no_motion_exit_ratio
+
     def _minimize_boundaries(self, level: _Level, params: np.ndarray, counter: list) -> tuple[np.ndarray, int]:
         """The final level's L-BFGS on the patches at motion boundaries only.
 
         Active: the patches with a 4-neighbour whose flow differs by more than ``final_min_diff_px``
         (either component), and their 8-neighbours. Only their parameters move; the loss is evaluated on
-        the events of the active patches and of the ring of patches around them (the events whose flow or
-        cells depend on an active parameter). Elsewhere the field is smooth and the coarser grid's
+        the events whose flow depends on an active parameter (and on those of ``final_context_rings``
+        rings of patches around them). Elsewhere the field is smooth and the coarser grid's
         solution (resampled) stands: a finer grid there only added noise (measured: rotation scene 5.9
         -> 5.8 %, mean of seeds 0-7) and cost a third of the solve. Returns (parameters, iterations).
         """
@@ -392,8 +424,10 @@ class PatchFlowSolver:
         active = _dilate(_boundaries(p, c.final_min_diff_px))
         if not active.any():
             return params, 0
-        ring = _dilate(active).ravel()
-        sel = np.any(ring[level.sampler.idx], axis=1)
+        ring = active
+        for _ in range(c.final_context_rings):
+            ring = _dilate(ring)
+        sel = np.any(ring.ravel()[level.sampler.idx], axis=1)
         sub = _subset(level, sel)
         # the level's objective (data / z + smoothness) times z / (the subset's cells at zero flow): of
         # order one like the other levels' (L-BFGS's ftol is relative to max(|f|, 1))
@@ -747,6 +781,7 @@ class PatchFlowSolver:
         loss_before = float(report.zero_loss)
 
         counter = [0]
+        no_motion = False
         params, iterations = self._start(levels, counter)
         solved = levels[1].grid if len(levels) > 1 else levels[0].grid
         for k in range(1, len(levels)):
@@ -769,14 +804,23 @@ class PatchFlowSolver:
                     ext = self._resample(level.grid, levels[k - 1].grid, coarser)
                     params = np.where(kept[None], ext, params.reshape(ext.shape))
             else:
-                params, _, it = self._minimize(level, params, counter)
+                params, fun, it = self._minimize(level, params, counter)
+                # worse than no motion after an intermediate grid: the finer levels would not reach
+                # min_improvement (a static scene's 32 px field ends 14 % above zero flow)
+                no_motion = 1 < k < len(levels) - 1 and self._no_motion(level, params, fun)
             iterations += it
             solved = level.grid
+            if no_motion:
+                params = np.zeros_like(params)
+                break
         if solved is not final_grid and solved.grid_shape != final_grid.grid_shape:
             params = self._resample(final_grid, solved, params)
 
-        u, v = report.sampler.flow(params)
-        loss_after = float(report.time_loss(u, v, grad=False))
+        if no_motion:
+            loss_after = loss_before
+        else:
+            u, v = report.sampler.flow(params)
+            loss_after = float(report.time_loss(u, v, grad=False))
         if not loss_after < loss_before * (1.0 - c.min_improvement):
             # the motion does not explain the events better than no motion: report no motion
             params = np.zeros_like(params)
@@ -792,6 +836,35 @@ class PatchFlowSolver:
         return FlowResult(float(t0_s), float(t1_s), dense.astype(np.float32),
                           (params / duration).astype(np.float32), loss_before, loss_after, iterations,
                           counter[0], time.perf_counter() - start, "ok", n)
+
+
+@njit(cache=True, error_model="numpy")
+def _smoothness_into(f, eps, weight, grad):
+    """:func:`cmax.smoothness.charbonnier_smoothness` of the (C, H, W) field ``f`` (equal up to
+    rounding): returns ``weight * L_smooth`` and adds its gradient to ``grad`` (C, H, W) in place. The
+    numpy version's dozen array operations were about 80 us per evaluation (4 ms per solve)."""
+    nc, h, w = f.shape
+    e2 = eps * eps
+    total = 0.0
+    for ch in range(nc):
+        for i in range(h):
+            for j in range(w):
+                a = f[ch, i, j]
+                if j + 1 < w:
+                    d = f[ch, i, j + 1] - a
+                    r = np.sqrt(d * d + e2)
+                    total += r
+                    g = weight * 2.0 * d / r
+                    grad[ch, i, j + 1] += g
+                    grad[ch, i, j] -= g
+                if i + 1 < h:
+                    d = f[ch, i + 1, j] - a
+                    r = np.sqrt(d * d + e2)
+                    total += r
+                    g = weight * 2.0 * d / r
+                    grad[ch, i + 1, j] += g
+                    grad[ch, i, j] -= g
+    return weight * 2.0 * total
 
 
 def _refine_block(config: PatchFlowConfig) -> int:

@@ -64,6 +64,20 @@ def test_zero_motion_gives_zero_flow(solver, windows):
     assert displacement < 0.05
 
 
+def test_no_motion_exit_skips_the_finer_levels_only_where_there_is_no_motion(windows):
+    # static scene: the 32 px level ends about 14 % above zero flow, so the final level is skipped and the
+    # answer is the one the full solve gives (no motion); a moving scene is not affected
+    on, off = PatchFlowSolver(SHAPE), PatchFlowSolver(SHAPE, PatchFlowConfig(no_motion_exit_ratio=0.0))
+    win = windows["static"]
+    fast, full = on.solve(win.events, win.t0_s, win.t1_s), off.solve(win.events, win.t0_s, win.t1_s)
+    assert not np.any(fast.flow_px_per_s) and not np.any(full.flow_px_per_s)
+    assert fast.loss_after == fast.loss_before == full.loss_before
+    assert fast.evaluations < full.evaluations and fast.iterations < full.iterations
+    win = windows["translation"]
+    a, b = on.solve(win.events, win.t0_s, win.t1_s), off.solve(win.events, win.t0_s, win.t1_s)
+    assert np.array_equal(a.flow_px_per_s, b.flow_px_per_s) and a.evaluations == b.evaluations
+
+
 # Issue targets: piecewise and rotational flow <= 5 %, an object over a background <= 10 %.
 # Measured with the default configuration (seeds 3 and 7): piecewise 4.9 / 5.4 %, rotation 4.8 / 3.3 %,
 # object 5.7 / 7.0 %; mean over seeds 0-7 (benchmarks/bench_solver.py --accuracy): translation 1.5 %,
@@ -129,7 +143,8 @@ def test_sensor_size_mismatch_is_an_error(windows):
 @pytest.mark.parametrize("kwargs", [
     {"model": "spline"}, {"patch_size": 0}, {"level_scales": (0.5, 1.0)}, {"level_scales": (0, 0.25, 0.5, 1)},
     {"tau_refs": ()}, {"max_iter": (10,)}, {"eps": -1.0}, {"smooth_eps": 0.0}, {"canvas_margin_px": -1},
-    {"final_min_diff_px": -1.0}, {"propagation_min_diff_px": -0.5},
+    {"final_min_diff_px": -1.0}, {"propagation_min_diff_px": -0.5}, {"final_context_rings": -1},
+    {"no_motion_exit_ratio": -1.0},
 ])
 def test_config_validation(kwargs):
     with pytest.raises(ValueError):
@@ -369,3 +384,18 @@ def test_affine_output_where_the_patch_flows_are_affine(windows):
         # an affine field: constant second differences
         f = on.flow_px_per_s.astype(np.float64)
         assert np.abs(np.diff(f, 2, axis=2)).max() < 1e-3 and np.abs(np.diff(f, 2, axis=1)).max() < 1e-3
+
+
+@pytest.mark.parametrize("shape", [(2, 9, 11), (2, 1, 5), (2, 5, 1), (2, 1, 1), (3, 4, 6)])
+def test_solver_smoothness_kernel_equals_charbonnier_smoothness(shape):
+    from cmax.patch_flow import _smoothness_into
+    from cmax.smoothness import charbonnier_smoothness
+
+    rng = np.random.default_rng(5)
+    field = rng.normal(scale=3.0, size=shape)
+    start = rng.normal(size=shape)
+    grad = start.copy()
+    value = _smoothness_into(field, 0.05, 0.003 / 99, grad)
+    expected, expected_grad = charbonnier_smoothness(field, 0.05, 0.003 / 99)
+    assert value == pytest.approx(expected, rel=1e-13, abs=1e-300)
+    np.testing.assert_allclose(grad, start + expected_grad, rtol=0, atol=1e-14)
