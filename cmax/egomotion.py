@@ -91,9 +91,10 @@ class EgomotionConfig:
         ``init_directions`` directions in the first search); no rotation solve. Falls back to the sweep
         when the patch-flow solve is not ``ok`` or fewer than 6 patches have enough events.
         ``"sweep"``: the rotation solve, then the plane sweep (below). Measured on the demo's simulated
-        sequences (dt = 4, ``cmax solve --method egomotion`` then ``cmax evaluate``, flow start / sweep
-        start): driving ARPE 11.0 / 29.6 deg, ARRE 0.016 / 0.040 rad, flow AEE 3.68 / 4.53 px;
-        indoor_flying ARPE 58.8 / 67.0 deg, ARRE 0.0033 / 0.0049 rad, AEE 0.29 / 0.33 px. On every 6th
+        sequences (dt = 4, ``cmax demo``'s tables, flow start / sweep start): driving ARPE 12.0 / 29.6
+        deg, ARRE 0.016 / 0.040 rad, flow AEE 3.65 / 4.53 px; indoor_flying ARPE 63.0 / 67.0 deg, ARRE
+        0.0035 / 0.0049 rad, AEE 0.29 / 0.33 px (one process per solve: 11.0 and 58.8 deg with the
+        patch-flow solver before its dense-output work). On every 6th
         driving window the flow start also reached the lower objective on 88 % of the windows. On the
         synthetic box scene of ``tests/cmax/test_egomotion.py`` both end near the objective's own
         minimum (~24 deg off there); the flow start costs ~25 % more time (``benchmarks/bench_egomotion.py``).

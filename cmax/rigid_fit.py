@@ -15,7 +15,7 @@ a set of directions on the sphere, then refined on ever finer tangent grids arou
 
 As the start of :class:`cmax.egomotion.EgomotionSolver` (the patch flows of the window as input, then
 the timestamp-loss refinement) this took the ARPE of the demo's simulated driving sequence (dt = 4,
-``cmax solve --method egomotion`` then ``cmax evaluate``) from 29.6 to 11.0 deg (see
+``cmax demo``) from 29.6 to 12.0 deg (see
 :class:`cmax.egomotion.EgomotionConfig`).
 """
 

@@ -228,10 +228,10 @@ def test_real_recording_lowers_the_loss_and_sharpens(solver):
         before = gaussian_filter(iwe(window.x, window.y, tau, 0 * u, 0 * v, 0.5, SHAPE), 1.0)
         after = gaussian_filter(iwe(window.x, window.y, tau, u, v, 0.5, SHAPE), 1.0)
         contrast.append(after.var() / before.var())
-    # measured over all 79 windows: loss lower on 76 (by 5-21 %; on three the solution gains 1.8-4.8 %,
-    # under min_improvement, and is reported as no motion), smoothed contrast higher on 71 of 79, never
-    # lower than 0.980 of the zero-flow contrast (before the speed work: loss lower on all 79 by 5-21 %,
-    # contrast higher on 75, never below 0.978)
+    # measured over all 79 windows: loss lower on 76 (by 9-21 %; on three the solution gains under
+    # min_improvement and is reported as no motion), smoothed contrast higher on 70 of 79, never lower
+    # than 0.984 of the zero-flow contrast (after the speed work: 71 of 79, 0.980; before it: loss lower on
+    # all 79 by 5-21 %, contrast higher on 75, never below 0.978)
     assert min(contrast) > 0.98
     assert np.median(contrast) > 1.0
 
