@@ -93,8 +93,8 @@ class EgomotionConfig:
         ``"sweep"``: the rotation solve, then the plane sweep (below). Measured on the demo's simulated
         sequences (dt = 4, ``cmax demo``'s tables, flow start / sweep start): driving ARPE 12.0 / 29.6
         deg, ARRE 0.016 / 0.040 rad, flow AEE 3.65 / 4.53 px; indoor_flying ARPE 63.0 / 67.0 deg, ARRE
-        0.0035 / 0.0049 rad, AEE 0.29 / 0.33 px (one process per solve: 11.0 and 58.8 deg with the
-        patch-flow solver before its dense-output work). On every 6th
+        0.0035 / 0.0049 rad, AEE 0.29 / 0.33 px (11.0 and 58.8 deg with the patch-flow solver as it
+        was before its dense-output work). On every 6th
         driving window the flow start also reached the lower objective on 88 % of the windows. On the
         synthetic box scene of ``tests/cmax/test_egomotion.py`` both end near the objective's own
         minimum (~24 deg off there); the flow start costs ~25 % more time (``benchmarks/bench_egomotion.py``).
