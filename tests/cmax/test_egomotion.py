@@ -168,6 +168,9 @@ def test_no_motion_is_flagged_not_diverged():
         assert r.status == "no_motion"
         assert np.all(r.angular_velocity_rad_per_s == 0) and np.all(r.flow_px_per_s == 0)
         assert r.loss_after == r.loss_before
+    # the patch-flow start finds no motion either, so the solve went on from the sweep (the fallback)
+    s = EgomotionSolver(CAM)
+    assert s._flow_start(win.events, win.t0_s, win.t1_s, s._prepare(win.events, win.t0_s, win.t1_s), [0]) is None
 
 
 def test_bad_input():
