@@ -89,7 +89,8 @@ class EgomotionConfig:
         margin, reference times and dither seed), then the rigid motion fitted to its patch flows
         (:func:`cmax.rigid_fit.fit_rigid_to_flow`: patches with at least ``init_min_events`` events,
         ``init_directions`` directions in the first search); no rotation solve. Falls back to the sweep
-        when the patch-flow solve is not ``ok`` or fewer than 6 patches have enough events.
+        when the patch-flow solve is not ``ok``, finds no motion (zero flow), or fewer than 6 patches
+        have enough events.
         ``"sweep"``: the rotation solve, then the plane sweep (below). Measured on the demo's simulated
         sequences (dt = 4, ``cmax demo``'s tables, flow start / sweep start): driving ARPE 12.0 / 29.6
         deg, ARRE 0.016 / 0.040 rad, flow AEE 3.65 / 4.53 px; indoor_flying ARPE 63.0 / 67.0 deg, ARRE
@@ -509,7 +510,7 @@ class EgomotionSolver(RotationSolver):
         c = self.config
         flow = self._flow_solver().solve(events, t0_s, t1_s)
         counter[0] += flow.evaluations
-        if flow.status != "ok":
+        if flow.status != "ok" or not np.any(flow.patch_flow_px_per_s):  # zero flow: its no-motion answer
             return None
         h, w = self.shape
         size = float(c.init_patch_size)
