@@ -22,8 +22,6 @@ An accuracy tool, not a speed benchmark: nothing is timed.
 from __future__ import annotations
 
 import argparse
-import glob
-from pathlib import Path
 
 import numpy as np
 
@@ -33,24 +31,11 @@ from cmax.result_file import read_result
 from cmax.rigid_fit import fit_rigid_to_flow
 from eval.calibration import read_camchain
 from eval.flow_gt import propagate_flow_gt
-from eval.metrics import pose_at, relative_pose
+from eval.metrics import arpe_deg, pose_at, relative_pose
 from eval.mvsec_gt import MvsecGT
+from learned.train_egodepth import find_camchain
 
 __all__ = ["main"]
-
-
-def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)), -1.0, 1.0))))
-
-
-def _camchain(path: str) -> str:
-    p = Path(path)
-    if p.is_dir():
-        found = sorted(glob.glob(str(p / "camchain*.yaml")))
-        if not found:
-            raise SystemExit(f"{path}: no camchain*.yaml in this folder")
-        return found[0]
-    return str(p)
 
 
 def main(argv=None) -> int:
@@ -64,7 +49,11 @@ def main(argv=None) -> int:
     ap.add_argument("--max-points", type=int, default=4000)
     args = ap.parse_args(argv)
 
-    cam = PinholeCamera.from_calibration(read_camchain(_camchain(args.calib)).left)
+    try:
+        camchain = find_camchain(args.calib)
+    except ValueError as exc:
+        raise SystemExit(str(exc)) from exc
+    cam = PinholeCamera.from_calibration(read_camchain(camchain).left)
     data = MvsecData(args.data, "left").open()
     gt = MvsecGT(args.gt)
     pts, poses = gt.pose_ts, gt.poses()
@@ -91,7 +80,7 @@ def main(argv=None) -> int:
             flows["result flow"] = (pred.flow_px_per_s[k] * (t1 - t0), has)
             v = pred.extras.get("linear_velocity")
             if v is not None and np.all(np.isfinite(v[k])) and np.linalg.norm(v[k]) > 0:
-                angles["result velocity"].append(_angle_deg(np.asarray(v[k], np.float64), t_gt))
+                angles["result velocity"].append(arpe_deg(np.asarray(v[k], np.float64), t_gt))
         for name, (flow, mask) in flows.items():
             yy, xx = np.nonzero(mask)
             if yy.size < 6:
@@ -100,7 +89,7 @@ def main(argv=None) -> int:
             yy, xx = yy[pick], xx[pick]
             fit = fit_rigid_to_flow(cam, xx.astype(np.float64), yy.astype(np.float64), flow[0, yy, xx],
                                     flow[1, yy, xx])
-            angles[name].append(_angle_deg(fit.direction, t_gt))
+            angles[name].append(arpe_deg(fit.direction, t_gt))
     print(f"{args.data}, dt = {args.dt}, windows with step {args.step}")
     print("| flow fitted | windows | ARPE mean (deg) | median | share under 3 deg |")
     print("|---|---|---|---|---|")
