@@ -39,6 +39,7 @@ __all__ = [
     "euler_to_matrix",
     "flow_from_disparity_pose",
     "pose_to_relative_motion",
+    "relative_motion_to_pose",
     "rotation_matrix_to_rotvec",
     "upsample_disparity",
 ]
@@ -145,6 +146,24 @@ def pose_to_relative_motion(pose) -> tuple[np.ndarray, np.ndarray]:
     rt = r.transpose(1, 2)
     t = -(rt @ p[:, 3:].unsqueeze(2))[:, :, 0]
     return rt.numpy(), t.numpy()
+
+
+def relative_motion_to_pose(r_rel, t_rel) -> np.ndarray:
+    """Network poses (N, 6) = (psi, beta, phi, T) of the camera's relative poses ``(R_rel (N, 3, 3), t_rel
+    (N, 3))`` (``T_c0_c1``): the inverse of :func:`pose_to_relative_motion` (``R = R_rel^T``, ``T = -R
+    t_rel``; Euler angles of ``R = R_z(phi) R_y(beta) R_x(psi)`` with ``|beta| < pi / 2``). For ground
+    truth in the network's terms (e.g. ``benchmarks/egodepth_loss_landscape.py``)."""
+    rr = np.asarray(r_rel, dtype=np.float64).reshape(-1, 3, 3)
+    tt = np.asarray(t_rel, dtype=np.float64).reshape(-1, 3)
+    if rr.shape[0] != tt.shape[0]:
+        raise ValueError(f"{rr.shape[0]} rotations for {tt.shape[0]} translations")
+    r = np.swapaxes(rr, 1, 2)
+    out = np.empty((r.shape[0], 6))
+    out[:, 0] = np.arctan2(r[:, 2, 1], r[:, 2, 2])
+    out[:, 1] = np.arcsin(np.clip(-r[:, 2, 0], -1.0, 1.0))
+    out[:, 2] = np.arctan2(r[:, 1, 0], r[:, 0, 0])
+    out[:, 3:] = -np.einsum("nij,nj->ni", r, tt)
+    return out
 
 
 def rotation_matrix_to_rotvec(r) -> np.ndarray:

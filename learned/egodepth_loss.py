@@ -13,10 +13,18 @@ network's disparity ``d_c,s`` (px of the scale's grid) and pose of that camera's
   (px per window), into the shared timestamp loss (:func:`learned.torch_loss.timestamp_loss`);
   ``L_temporal = L_time(left) + L_time(right)``.
 * **stereo** (sec. 3.4.2): the events warped by that flow to ``stereo_tau_ref`` (eq. 4; default the
-  window's middle) are splatted into an event-count image on the scale's grid
-  (:func:`learned.stereo_loss.event_count_image`, coordinates ``(x + 0.5) w / W - 0.5``), soft census
-  transformed (window ``census_window``, ``census_beta``), and compared across cameras by
-  :func:`learned.stereo_loss.stereo_census_loss` (Charbonnier, both directions).
+  window's middle) are splatted into an event-count image (:func:`learned.stereo_loss.event_count_image`),
+  soft census transformed (window ``census_window``, ``census_beta``), and compared across cameras by
+  :func:`learned.stereo_loss.stereo_census_loss` (Charbonnier, both directions) under the scale's
+  disparity. With ``stereo_resolution = "input"`` (the default) this happens on the input grid, the
+  scale's disparity upsampled to it as for the temporal term (the full-resolution multi-scale loss of
+  Godard et al., ICCV 2019, Monodepth2). With ``"scale"`` it happens on the scale's own grid
+  (coordinates ``(x + 0.5) w / W - 0.5``). The paper does not say which. Measured on the simulated
+  drive at half scale (disparities of 0.5-2 px): on the coarse grids a disparity is a fraction of a
+  pixel, and the census term there was lowest at zero disparity (the H/8 and H/4 terms rose
+  monotonically with the ground-truth disparity scaled by 0 .. 3). Those terms pulled the training
+  towards zero disparity, and it collapsed there. On the input grid every scale's term is lowest at
+  the ground truth (12 % below zero disparity).
 * **consistency**: :func:`learned.stereo_loss.lr_consistency_loss` of ``d_left,s`` and ``d_right,s``.
 * **smoothness** (eq. 9): :func:`learned.losses.charbonnier_smoothness_torch` of both disparities
   (normalised: the mean of rho, as the flow loss).
@@ -51,6 +59,9 @@ __all__ = ["EGODEPTH_TERMS", "camera_flow_at_events", "egodepth_loss"]
 EGODEPTH_TERMS = ("temporal", "stereo", "consistency", "smoothness")
 """The loss terms, in the order of the paper's total."""
 
+STEREO_RESOLUTIONS = ("scale", "input")
+"""Where the stereo census term of a decoder scale is computed (``stereo_resolution``)."""
+
 _EVENT_KEYS = ("x", "y", "tau", "pol", "offsets")
 
 
@@ -70,7 +81,8 @@ def egodepth_loss(out_left: Mapping, out_right: Mapping, batch: Mapping, num_bin
                   lambda_stereo: float = 1.0, lambda_consistency: float = 0.1, lambda_smooth: float = 0.2,
                   census_window: int = 7, census_beta: float = 0.1, charbonnier_eps: float = 1e-3,
                   smooth_eps: float = 1e-3, stereo_tau_ref: float = 0.5,
-                  dither_px: float = 0.0, dither_seed: int = 0, scale_weights: Sequence[float] | None = None,
+                  dither_px: float = 0.0, dither_seed: int = 0, stereo_resolution: str = "input",
+                  scale_weights: Sequence[float] | None = None,
                   tau_refs: Sequence[float] = (0.0, 1.0), eps: float = 1e-9, normalize: bool | str = True,
                   backend: str = "auto") -> dict[str, Tensor]:
     """The loss of a stereo batch (see the module docstring).
@@ -87,6 +99,8 @@ def egodepth_loss(out_left: Mapping, out_right: Mapping, batch: Mapping, num_bin
         census_window, census_beta: the soft census. charbonnier_eps: rho of the census difference.
         smooth_eps: of the disparity smoothness. stereo_tau_ref: deblurring time of the count images.
         dither_px, dither_seed: the coordinates' sub-pixel dither (0: none; see the module docstring).
+        stereo_resolution: ``"scale"`` (count images, census and warp on each scale's grid) or ``"input"``
+            (every scale's disparity upsampled to the input grid first; see the module docstring).
         scale_weights, tau_refs, eps, normalize, backend: as :func:`learned.losses.flow_loss`.
     """
     for name, out in (("out_left", out_left), ("out_right", out_right)):
@@ -107,6 +121,8 @@ def egodepth_loss(out_left: Mapping, out_right: Mapping, batch: Mapping, num_bin
         num_bins = int(batch["left"]["volume"].shape[1])
     if int(num_bins) < 2:
         raise ValueError(f"num_bins must be >= 2, got {num_bins}")
+    if stereo_resolution not in STEREO_RESOLUTIONS:
+        raise ValueError(f"stereo_resolution must be one of {STEREO_RESOLUTIONS}, got {stereo_resolution!r}")
     disp_l, disp_r = list(out_left["disparity"]), list(out_right["disparity"])
     if len(disp_l) == 0 or len(disp_l) != len(disp_r):
         raise ValueError(f"egodepth_loss: {len(disp_l)} left and {len(disp_r)} right disparity scales")
@@ -141,7 +157,11 @@ def egodepth_loss(out_left: Mapping, out_right: Mapping, batch: Mapping, num_bin
         if dl.shape != dr.shape or dl.dim() != 4 or dl.shape[1] != 1:
             raise ValueError(f"scale {s}: left {tuple(dl.shape)} and right {tuple(dr.shape)} disparities must be "
                              "(N, 1, h, w) of one shape")
-        h, w = int(dl.shape[2]), int(dl.shape[3])
+        if stereo_resolution == "input":
+            sdl, sdr = upsample_disparity(dl, size), upsample_disparity(dr, size)
+        else:
+            sdl, sdr = dl, dr
+        h, w = int(sdl.shape[2]), int(sdl.shape[3])
         scale_x, scale_y = w / size[1], h / size[0]
         temporal = finest.new_zeros(())
         census = {}
@@ -159,7 +179,7 @@ def egodepth_loss(out_left: Mapping, out_right: Mapping, batch: Mapping, num_bin
             census[cam] = soft_census_transform_torch(img, census_window, census_beta)
         terms = {
             "temporal": temporal,
-            "stereo": stereo_census_loss(census["left"], census["right"], dl, dr, charbonnier_eps,
+            "stereo": stereo_census_loss(census["left"], census["right"], sdl, sdr, charbonnier_eps,
                                          cx_off * scale_x).mean(),
             "consistency": lr_consistency_loss(dl, dr, cx_off * scale_x).mean(),
             "smoothness": charbonnier_smoothness_torch(torch.cat([dl, dr], 1), smooth_eps, True).mean(),

@@ -39,7 +39,7 @@ import torch
 
 from cmax.camera import PinholeCamera
 
-from .egodepth_loss import egodepth_loss
+from .egodepth_loss import STEREO_RESOLUTIONS, egodepth_loss
 from .egodepth_network import EgoDepthNet
 from .network import WIDTHS
 from .stereo_dataset import StereoEventWindowDataset, collate_stereo_windows
@@ -66,7 +66,8 @@ class EgoDepthConfig(TrainConfig):
     ``calib``: camchain file or folder (required to train). ``lambda_stereo``, ``lambda_consistency``,
     ``lambda_smooth``: lambda_2, lambda_3, lambda_4 (the paper: 1.0, 0.1, 0.2). ``census_window``,
     ``census_beta``, ``charbonnier_eps``, ``stereo_tau_ref``, ``dither_px`` (the events' sub-pixel dither,
-    seeded by ``seed``): :func:`learned.egodepth_loss.egodepth_loss`.
+    seeded by ``seed``), ``stereo_resolution`` (``"input"`` or ``"scale"``: the grid of each scale's census
+    term): :func:`learned.egodepth_loss.egodepth_loss`.
     ``init_disparity_fraction``, ``rotation_scale``, ``translation_scale``: the network
     (:class:`learned.egodepth_network.EgoDepthNet`; its disparity scale is the crop width). ``rectify``:
     rectify events with the calibration folder's maps. ``max_time_offset_s``: the left / right
@@ -87,6 +88,7 @@ class EgoDepthConfig(TrainConfig):
     rotation_scale: float = 0.01
     translation_scale: float = 0.1
     dither_px: float = 1.0
+    stereo_resolution: str = "input"
     rectify: bool = False
     max_time_offset_s: float = 0.1
 
@@ -128,6 +130,8 @@ class EgoDepthConfig(TrainConfig):
                             "cmax predict --model egodepth and cmax evaluate)")
         if self.calib is not None and not isinstance(self.calib, str):
             bad("calib", "must be a path (string)")
+        if self.stereo_resolution not in STEREO_RESOLUTIONS:
+            bad("stereo_resolution", f"must be one of {STEREO_RESOLUTIONS}")
         if not isinstance(self.rectify, bool):
             bad("rectify", "must be true or false")
 
@@ -280,5 +284,5 @@ def _loss_fn(out_left, out_right, batch, config: EgoDepthConfig) -> dict:
                          census_window=config.census_window, census_beta=config.census_beta,
                          charbonnier_eps=config.charbonnier_eps, smooth_eps=config.smooth_eps,
                          stereo_tau_ref=config.stereo_tau_ref, dither_px=config.dither_px,
-                         dither_seed=config.seed, eps=config.loss_eps, normalize=config.loss_normalize,
-                         backend=config.backend)
+                         dither_seed=config.seed, stereo_resolution=config.stereo_resolution,
+                         eps=config.loss_eps, normalize=config.loss_normalize, backend=config.backend)

@@ -14,6 +14,7 @@ from learned.egodepth_geometry import (
     euler_to_matrix,
     flow_from_disparity_pose,
     pose_to_relative_motion,
+    relative_motion_to_pose,
     rotation_matrix_to_rotvec,
     upsample_disparity,
 )
@@ -99,6 +100,16 @@ def test_relative_motion_convention():
     p = rng.normal(size=(10, 3))
     # P_end = R P + T (network) equals the point seen from the camera at its relative pose (R_rel, t_rel)
     np.testing.assert_allclose(p @ r.T + pose[3:], (p - t_rel[0]) @ r_rel[0], atol=1e-12)
+
+
+def test_relative_motion_to_pose_inverts_pose_to_relative_motion():
+    rng = _rng(5)
+    pose = np.c_[rng.normal(scale=0.4, size=(6, 3)), rng.normal(size=(6, 3))]
+    pose[0, :3] = 0.0
+    r_rel, t_rel = pose_to_relative_motion(pose)
+    np.testing.assert_allclose(relative_motion_to_pose(r_rel, t_rel), pose, atol=1e-12)
+    with pytest.raises(ValueError, match="2 rotations for 3 translations"):
+        relative_motion_to_pose(r_rel[:2], t_rel[:3])
 
 
 def test_rotvec_matches_scipy():

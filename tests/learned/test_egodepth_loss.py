@@ -132,3 +132,41 @@ def test_two_step_overfit_on_one_stereo_pair_lowers_every_term(stereo_pair):
         alone = {t: (1.0 if t == term else 0.0) for t in EGODEPTH_TERMS}
         first, last = _two_steps(stereo_pair, alone)
         assert last[term] < first[term], (term, first, last)
+
+
+def _shifted_stereo_batch(disparity_px: int, h=32, w=64, n=400, seed=5):
+    """A static stereo pair (zero pose): random left events, the right ones ``disparity_px`` to the left."""
+    rng = np.random.default_rng(seed)
+    x = rng.integers(disparity_px, w, n)
+    y = rng.integers(0, h, n)
+    tau = torch.tensor(np.sort(rng.uniform(0, 1, n)))
+    pol = torch.tensor(rng.integers(0, 2, n))
+    cam = {"y": torch.tensor(y, dtype=torch.float64), "tau": tau, "pol": pol, "offsets": torch.tensor([0, n])}
+    k = torch.tensor([[30.0, 30.0, w / 2, h / 2]], dtype=torch.float64)
+    return {"left": cam | {"x": torch.tensor(x, dtype=torch.float64)},
+            "right": cam | {"x": torch.tensor(x - disparity_px, dtype=torch.float64)},
+            "intrinsics_left": k, "intrinsics_right": k.clone(), "baseline_m": torch.tensor([0.1], dtype=torch.float64)}
+
+
+def test_stereo_term_on_the_input_grid_is_lowest_at_the_true_disparity_at_every_scale():
+    """stereo_resolution = "input": each scale's disparity is upsampled to the input grid before the census
+    comparison, so even the H/8 scale, where 2 px are a quarter of its pixel, is lowest at the truth. On the
+    scales' own grids ("scale") the coarsest term is lowest at zero disparity: the bias that made training
+    collapse to zero disparity on the simulated drive."""
+    true_px = 2
+    b = _shifted_stereo_batch(true_px)
+    grids = ((4, 8), (8, 16), (16, 32), (32, 64))
+    best = {}
+    for res in ("input", "scale"):
+        losses = {}
+        for cand in (0.0, 1.0, 2.0, 3.0, 4.0):
+            disp = [torch.full((1, 1, h, w), cand * w / 64, dtype=torch.float64) for h, w in grids]
+            out = {"disparity": disp, "pose": torch.zeros(1, 6, dtype=torch.float64)}
+            terms = egodepth_loss(out, out, b, 5, census_window=3, stereo_resolution=res, backend="torch")
+            losses[cand] = [float(terms[f"stereo_{s}"]) for s in range(len(grids))]
+        best[res] = [min(losses, key=lambda c, s=s: losses[c][s]) for s in range(len(grids))]
+    assert best["input"] == [float(true_px)] * len(grids)
+    assert best["scale"][-1] == float(true_px)  # the finest grid is the input grid
+    assert best["scale"][0] == 0.0
+    with pytest.raises(ValueError, match="stereo_resolution"):
+        egodepth_loss(out, out, b, 5, stereo_resolution="coarse")
