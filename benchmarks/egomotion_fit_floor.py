@@ -29,11 +29,10 @@ from cmax.camera import PinholeCamera
 from cmax.mvsec import MvsecData
 from cmax.result_file import read_result
 from cmax.rigid_fit import fit_rigid_to_flow
-from eval.calibration import read_camchain
+from eval.calibration import find_camchain, read_camchain
 from eval.flow_gt import propagate_flow_gt
 from eval.metrics import arpe_deg, pose_at, relative_pose
 from eval.mvsec_gt import MvsecGT
-from learned.train_egodepth import find_camchain
 
 __all__ = ["main"]
 

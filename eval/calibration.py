@@ -38,6 +38,7 @@ __all__ = [
     "RectificationMaps",
     "StereoCalibration",
     "distort_equidistant",
+    "find_camchain",
     "parse_simple_yaml",
     "raw_to_rectified",
     "read_camchain",
@@ -598,6 +599,22 @@ def _camera_from_yaml(entry, cam: str, source: str) -> CameraCalibration:
         )
     except (CalibrationError, TypeError, ValueError) as exc:
         raise CalibrationError(f"{source}: {cam}: {exc}") from exc
+
+
+def find_camchain(calib) -> Path:
+    """The camchain YAML of ``calib``: the file itself, or the one ``camchain*.yaml`` (else ``*.yaml``) of
+    a folder (as the simulator's ``NAME_calib/``). Raises :class:`CalibrationError` (a ValueError) naming
+    the path."""
+    path = Path(calib)
+    if path.is_dir():
+        found = sorted(path.glob("camchain*.yaml")) or sorted(path.glob("*.yaml"))
+        if len(found) != 1:
+            raise CalibrationError(f"{path}: expected one camchain*.yaml in the calibration folder, found "
+                                   f"{len(found)}")
+        return found[0]
+    if not path.is_file():
+        raise CalibrationError(f"{path}: no such calibration file or folder")
+    return path
 
 
 def read_camchain(yaml_path) -> StereoCalibration:

@@ -50,7 +50,6 @@ __all__ = [
     "EgoDepthConfig",
     "build_egodepth_model",
     "egodepth_model_from_checkpoint",
-    "find_camchain",
     "load_egodepth_checkpoint",
     "load_stereo_cameras",
     "train_egodepth",
@@ -165,25 +164,11 @@ def egodepth_model_from_checkpoint(ckpt: dict, path: str | os.PathLike = "checkp
     return model_from_checkpoint(ckpt, path, build_egodepth_model)
 
 
-def find_camchain(calib: str | os.PathLike) -> Path:
-    """The camchain YAML of ``calib``: the file itself, or the one ``camchain*.yaml`` (else ``*.yaml``) of
-    a folder. Raises ValueError naming the path."""
-    path = Path(calib)
-    if path.is_dir():
-        found = sorted(path.glob("camchain*.yaml")) or sorted(path.glob("*.yaml"))
-        if len(found) != 1:
-            raise ValueError(f"{path}: expected one camchain*.yaml in the calibration folder, found {len(found)}")
-        return found[0]
-    if not path.is_file():
-        raise ValueError(f"{path}: no such calibration file or folder")
-    return path
-
-
 def load_stereo_cameras(calib: str | os.PathLike) -> tuple[PinholeCamera, PinholeCamera, Path]:
     """``(left, right, camchain path)``: the rectified cameras of a stereo calibration (the right one with
     ``baseline_m`` > 0). Raises ``eval.calibration.CalibrationError`` (a ValueError) naming the file and
     the key for a calibration without rectified projections or without a baseline."""
-    from eval.calibration import CalibrationError, read_camchain
+    from eval.calibration import CalibrationError, find_camchain, read_camchain
 
     path = find_camchain(calib)
     stereo = read_camchain(path)

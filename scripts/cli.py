@@ -115,16 +115,12 @@ SOLVE_METHODS = ("patch", "rotation", "egomotion", "stereo-egomotion")
 
 
 def _camchain_path(calib: str) -> Path:
-    path = Path(calib)
-    if path.is_dir():
-        found = sorted(path.glob("camchain*.yaml")) or sorted(path.glob("*.yaml"))
-        if len(found) != 1:
-            raise CliError(f"--calib {calib}: expected one camchain*.yaml in the folder, found "
-                           f"{len(found)}")
-        return found[0]
-    if not path.is_file():
-        raise CliError(f"--calib {calib}: no such file or folder")
-    return path
+    from eval.calibration import CalibrationError, find_camchain
+
+    try:
+        return find_camchain(calib)
+    except CalibrationError as exc:
+        raise CliError(f"--calib: {exc}") from exc
 
 
 def _egomotion_solver(args, source):

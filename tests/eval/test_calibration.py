@@ -13,6 +13,7 @@ from eval.calibration import (
     CameraCalibration,
     StereoCalibration,
     distort_equidistant,
+    find_camchain,
     parse_simple_yaml,
     raw_to_rectified,
     read_camchain,
@@ -281,3 +282,20 @@ def test_camera_validation():
         simple_cam(P=np.eye(3))
     with pytest.raises(CalibrationError, match="NaN"):
         simple_cam(R=np.full((3, 3), np.nan))
+
+
+def test_find_camchain_in_a_folder_or_as_a_file(tmp_path):
+    one = tmp_path / "one"
+    one.mkdir()
+    (one / "notes.yaml").write_text("a: 1\n")
+    (one / "camchain-imucam-x.yaml").write_text("a: 1\n")
+    assert find_camchain(one) == one / "camchain-imucam-x.yaml"  # camchain*.yaml wins over other YAML
+    assert find_camchain(one / "notes.yaml") == one / "notes.yaml"
+    two = tmp_path / "two"
+    two.mkdir()
+    (two / "camchain-a.yaml").write_text("a: 1\n")
+    (two / "camchain-b.yaml").write_text("a: 1\n")
+    with pytest.raises(CalibrationError, match="expected one camchain.*found 2"):
+        find_camchain(two)
+    with pytest.raises(CalibrationError, match="no such calibration file or folder"):
+        find_camchain(tmp_path / "nowhere")

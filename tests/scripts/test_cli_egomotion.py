@@ -81,7 +81,7 @@ def test_bad_input(sim, tmp_path, capsys):
     assert rc == 2 and "--calib applies to the egomotion methods" in err
     rc, _, err = cli(capsys, "solve", sim["data"], "--out", out, "--method", "rotation", "--calib",
                      tmp_path / "nowhere", "--no-progress")
-    assert rc == 2 and "no such file or folder" in err
+    assert rc == 2 and "no such calibration file or folder" in err
     rc, _, err = cli(capsys, "solve", sim["data"], "--out", out, "--method", "rotation", "--calib",
                      sim["calib_dir"], "--flicker-hz", 120, "--no-progress")
     assert rc == 2 and "--flicker-hz needs --flicker-filter" in err
