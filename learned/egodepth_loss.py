@@ -28,6 +28,11 @@ network's disparity ``d_c,s`` (px of the scale's grid) and pose of that camera's
 * **consistency**: :func:`learned.stereo_loss.lr_consistency_loss` of ``d_left,s`` and ``d_right,s``.
 * **smoothness** (eq. 9): :func:`learned.losses.charbonnier_smoothness_torch` of both disparities
   (normalised: the mean of rho, as the flow loss).
+* **outside** (not in the paper; weight ``lambda_outside``, default 0: off, and then not logged): the
+  mean over events, both cameras and both reference times of how far (px) each warped event lies
+  outside the image, 0 for events inside. Without it, both the timestamp loss and the census of the
+  count images are smallest when the flow pushes every event off the image, a solution that
+  CPU-sized training runs fell into (``learned/train_egodepth.py``).
 
 Dither (``dither_px`` > 0): the event coordinates used by the temporal and stereo terms are moved by
 a fixed, seeded sub-pixel offset, uniform in ``[-dither_px / 2, dither_px / 2)`` per axis (event ``i``
@@ -48,6 +53,7 @@ from collections.abc import Mapping, Sequence
 
 import torch
 from torch import Tensor
+from torch.nn import functional as F
 
 from .egodepth_geometry import flow_from_disparity_pose, upsample_disparity
 from .losses import charbonnier_smoothness_torch, sample_flow_at_events
@@ -82,6 +88,7 @@ def egodepth_loss(out_left: Mapping, out_right: Mapping, batch: Mapping, num_bin
                   census_window: int = 7, census_beta: float = 0.1, charbonnier_eps: float = 1e-3,
                   smooth_eps: float = 1e-3, stereo_tau_ref: float = 0.5,
                   dither_px: float = 0.0, dither_seed: int = 0, stereo_resolution: str = "input",
+                  lambda_outside: float = 0.0,
                   scale_weights: Sequence[float] | None = None,
                   tau_refs: Sequence[float] = (0.0, 1.0), eps: float = 1e-9, normalize: bool | str = True,
                   backend: str = "auto") -> dict[str, Tensor]:
@@ -99,6 +106,7 @@ def egodepth_loss(out_left: Mapping, out_right: Mapping, batch: Mapping, num_bin
         census_window, census_beta: the soft census. charbonnier_eps: rho of the census difference.
         smooth_eps: of the disparity smoothness. stereo_tau_ref: deblurring time of the count images.
         dither_px, dither_seed: the coordinates' sub-pixel dither (0: none; see the module docstring).
+        lambda_outside: weight of the ``outside`` term (0: off; see the module docstring).
         stereo_resolution: ``"scale"`` (count images, census and warp on each scale's grid) or ``"input"``
             (every scale's disparity upsampled to the input grid first; see the module docstring).
         scale_weights, tau_refs, eps, normalize, backend: as :func:`learned.losses.flow_loss`.
@@ -121,6 +129,8 @@ def egodepth_loss(out_left: Mapping, out_right: Mapping, batch: Mapping, num_bin
         num_bins = int(batch["left"]["volume"].shape[1])
     if int(num_bins) < 2:
         raise ValueError(f"num_bins must be >= 2, got {num_bins}")
+    if not (lambda_outside >= 0 and math.isfinite(lambda_outside)):
+        raise ValueError(f"lambda_outside must be a finite number >= 0, got {lambda_outside}")
     if stereo_resolution not in STEREO_RESOLUTIONS:
         raise ValueError(f"stereo_resolution must be one of {STEREO_RESOLUTIONS}, got {stereo_resolution!r}")
     disp_l, disp_r = list(out_left["disparity"]), list(out_right["disparity"])
@@ -164,6 +174,7 @@ def egodepth_loss(out_left: Mapping, out_right: Mapping, batch: Mapping, num_bin
         h, w = int(sdl.shape[2]), int(sdl.shape[3])
         scale_x, scale_y = w / size[1], h / size[0]
         temporal = finest.new_zeros(())
+        outside = finest.new_zeros(())
         census = {}
         for cam, d in (("left", dl), ("right", dr)):
             e = ev[cam]
@@ -172,6 +183,10 @@ def egodepth_loss(out_left: Mapping, out_right: Mapping, batch: Mapping, num_bin
             x, y, tau = e["x"].to(dtype), e["y"].to(dtype), e["tau"].to(dtype)
             temporal = temporal + timestamp_loss(x, y, tau, e["pol"], u, v, size[0], size[1], e["offsets"],
                                                  tau_refs, eps, normalize, "mean", backend)
+            if lambda_outside > 0:
+                for ref in tau_refs:
+                    outside = outside + _outside_px(x + (float(ref) - tau) * u, y + (float(ref) - tau) * v,
+                                                    size) / (2 * len(tau_refs))
             dt = float(stereo_tau_ref) - tau
             xs = (x + dt * u + 0.5) * scale_x - 0.5
             ys = (y + dt * v + 0.5) * scale_y - 0.5
@@ -188,6 +203,17 @@ def egodepth_loss(out_left: Mapping, out_right: Mapping, batch: Mapping, num_bin
             out[f"{t}_{s}"] = terms[t]
             totals[t] = totals[t] + weights[s] * terms[t]
             weighted = weighted + weights[s] * lam[t] * terms[t]
+        if lambda_outside > 0:
+            out[f"outside_{s}"] = outside
+            totals["outside"] = totals.get("outside", finest.new_zeros(())) + weights[s] * outside
+            weighted = weighted + weights[s] * float(lambda_outside) * outside
     out.update(totals)
     out["loss"] = weighted
     return out
+
+
+def _outside_px(xw: Tensor, yw: Tensor, size: tuple[int, int]) -> Tensor:
+    """Mean over events of the L1 distance (px) of warped positions outside ``[0, W-1] x [0, H-1]``."""
+    h, w = size
+    d = F.relu(-xw) + F.relu(xw - (w - 1)) + F.relu(-yw) + F.relu(yw - (h - 1))
+    return d.mean() if d.numel() else d.sum()

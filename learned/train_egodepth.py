@@ -13,6 +13,27 @@ Settings: :class:`EgoDepthConfig`, a :class:`learned.train.TrainConfig` with the
 disparity and pose scales). The paper does not state the census window; the default 5 (24 channels)
 costs half of 7 on a CPU.
 
+What CPU-sized runs did (half-scale simulated drives s20-s22, 7,500 events, 128 px crops, batch 4,
+quarter width; held-out drive s23, dt = 1; ``benchmarks/egodepth_loss_landscape.py`` shows the terms'
+landscape; numbers in the closing notes of the learned-egodepth issue):
+
+* with the stereo census term on each scale's own grid (the old behaviour, ``stereo_resolution =
+  "scale"``), lr 3e-4, 1,000 steps: flat loss, the disparity collapsed to zero;
+* on the input grid, lr 3e-4: flat loss again; the depth stayed at its initial ~8 m everywhere (its
+  error at 10 m, 1.8 m, is the initial value's, not learned);
+* on the input grid, lr 2e-3, seed 0: at step 400 the held-out depth followed the ground truth (log-depth
+  correlation 0.78 per window; 0.93 m error at 10 m after one scale per window, against 1.42 m for the
+  best constant per window) but at twice its distance (7.1 m error at 10 m), with ARPE 17 deg; between
+  steps 400 and 500 the run left that for a pose of about 15 m per window whose flow pushes every event
+  off the image, where the timestamp loss and the census of the emptied count images are both
+  smallest (the same run at step 1,000: ARPE 87 deg, AEE 1e6 px). Seed 1 fell into such a solution
+  within 100 steps. Bounding the pose head (tanh, 1 m and 0.1 rad per window; tried, not kept) did not
+  prevent a collapse;
+* the same with ``lambda_outside = 1`` (seeds 0 and 1, 600 steps): neither run collapsed (held-out flow
+  AEE 1.3-1.7 px, ARRE 0.001-0.004 rad), but neither learned usable depth: seed 0 reached a log-depth
+  correlation of 0.54 at three times the true distance (ARPE 22 deg), seed 1 none. No run beat the
+  baselines of ``cmax baseline`` (ARPE 0.26 deg, ARRE 0.00095 rad on the nearly straight drive).
+
 Checkpoints: format :data:`CHECKPOINT_FORMAT` (``"cmax-egodepth-checkpoint-v1"``), with the training
 cameras (``cameras``: left and right ``fx, fy, cx, cy, baseline_m``) so that prediction can turn
 disparity into metric depth without the calibration; a flow-network checkpoint given here, or this one
@@ -66,7 +87,8 @@ class EgoDepthConfig(TrainConfig):
     ``lambda_smooth``: lambda_2, lambda_3, lambda_4 (the paper: 1.0, 0.1, 0.2). ``census_window``,
     ``census_beta``, ``charbonnier_eps``, ``stereo_tau_ref``, ``dither_px`` (the events' sub-pixel dither,
     seeded by ``seed``), ``stereo_resolution`` (``"input"`` or ``"scale"``: the grid of each scale's census
-    term): :func:`learned.egodepth_loss.egodepth_loss`.
+    term), ``lambda_outside`` (the weight of the loss's ``outside`` term, not in the paper; 0: off):
+    :func:`learned.egodepth_loss.egodepth_loss`.
     ``init_disparity_fraction``, ``rotation_scale``, ``translation_scale``: the network
     (:class:`learned.egodepth_network.EgoDepthNet`; its disparity scale is the crop width). ``rectify``:
     rectify events with the calibration folder's maps. ``max_time_offset_s``: the left / right
@@ -88,6 +110,7 @@ class EgoDepthConfig(TrainConfig):
     translation_scale: float = 0.1
     dither_px: float = 1.0
     stereo_resolution: str = "input"
+    lambda_outside: float = 0.0
     rectify: bool = False
     max_time_offset_s: float = 0.1
 
@@ -97,13 +120,13 @@ class EgoDepthConfig(TrainConfig):
         def bad(name, why):
             raise ValueError(f"EgoDepthConfig.{name} = {getattr(self, name)!r}: {why}")
 
-        for name in ("lambda_stereo", "lambda_consistency", "census_beta", "charbonnier_eps", "rotation_scale",
-                     "translation_scale", "max_time_offset_s", "stereo_tau_ref", "init_disparity_fraction",
-                     "dither_px"):
+        for name in ("lambda_stereo", "lambda_consistency", "lambda_outside", "census_beta", "charbonnier_eps",
+                     "rotation_scale", "translation_scale", "max_time_offset_s", "stereo_tau_ref",
+                     "init_disparity_fraction", "dither_px"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 bad(name, "must be a finite number")
-        for name in ("lambda_stereo", "lambda_consistency", "dither_px"):
+        for name in ("lambda_stereo", "lambda_consistency", "dither_px", "lambda_outside"):
             if getattr(self, name) < 0:
                 bad(name, "must be >= 0")
         for name in ("census_beta", "charbonnier_eps", "rotation_scale", "translation_scale", "max_time_offset_s"):
@@ -270,4 +293,5 @@ def _loss_fn(out_left, out_right, batch, config: EgoDepthConfig) -> dict:
                          charbonnier_eps=config.charbonnier_eps, smooth_eps=config.smooth_eps,
                          stereo_tau_ref=config.stereo_tau_ref, dither_px=config.dither_px,
                          dither_seed=config.seed, stereo_resolution=config.stereo_resolution,
+                         lambda_outside=config.lambda_outside,
                          eps=config.loss_eps, normalize=config.loss_normalize, backend=config.backend)

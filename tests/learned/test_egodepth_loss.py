@@ -170,3 +170,32 @@ def test_stereo_term_on_the_input_grid_is_lowest_at_the_true_disparity_at_every_
     assert best["scale"][0] == 0.0
     with pytest.raises(ValueError, match="stereo_resolution"):
         egodepth_loss(out, out, b, 5, stereo_resolution="coarse")
+
+
+def test_outside_term_measures_how_far_warped_events_leave_the_image():
+    """lambda_outside > 0 logs ``outside``: the mean over events, cameras and reference times of the L1
+    distance outside the image (0 inside), and adds it to the total with its weight; off by default."""
+    b = _shifted_stereo_batch(2)
+    grids = ((16, 32), (32, 64))
+    disp = [torch.full((1, 1, h, w), 2.0 * w / 64, dtype=torch.float64) for h, w in grids]
+    still = {"disparity": disp, "pose": torch.zeros(1, 6, dtype=torch.float64)}
+    base = egodepth_loss(still, still, b, 5, census_window=3, backend="torch")
+    assert "outside" not in base
+    on = egodepth_loss(still, still, b, 5, census_window=3, lambda_outside=2.0, backend="torch")
+    assert on["outside"].item() == 0.0 and on["loss"].item() == pytest.approx(base["loss"].item(), rel=1e-12)
+    pose = torch.tensor([[0.0, 0.0, 0.0, 0.5, 0.0, 0.0]], dtype=torch.float64)  # sideways: a large flow
+    moving = {"disparity": disp, "pose": pose}
+    terms = egodepth_loss(moving, moving, b, 5, census_window=3, lambda_outside=2.0, backend="torch")
+    naive = 0.0
+    for cam in ("left", "right"):
+        _, uv = camera_flow_at_events(disp[-1], pose, b[cam], b["intrinsics_left"], b["baseline_m"], 5, (32, 64))
+        x, y, tau = b[cam]["x"].numpy(), b[cam]["y"].numpy(), b[cam]["tau"].numpy()
+        for ref in (0.0, 1.0):
+            xw = x + (ref - tau) * uv[:, 0].numpy()
+            yw = y + (ref - tau) * uv[:, 1].numpy()
+            naive += np.mean(np.maximum(-xw, 0) + np.maximum(xw - 63, 0) + np.maximum(-yw, 0) + np.maximum(yw - 31, 0))
+    assert terms["outside_1"].item() == pytest.approx(naive / 4, rel=1e-12) and naive > 1.0
+    without = egodepth_loss(moving, moving, b, 5, census_window=3, backend="torch")
+    assert terms["loss"].item() == pytest.approx(without["loss"].item() + 2.0 * terms["outside"].item(), rel=1e-12)
+    with pytest.raises(ValueError, match="lambda_outside"):
+        egodepth_loss(moving, moving, b, 5, lambda_outside=-1.0)

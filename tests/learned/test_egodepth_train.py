@@ -109,6 +109,8 @@ def test_config_checks(seq, tmp_path):
         EgoDepthConfig(val_data="a", val_gt="b")
     with pytest.raises(ValueError, match="EgoDepthConfig.random_flip"):
         EgoDepthConfig(random_flip=True)
+    with pytest.raises(ValueError, match="EgoDepthConfig.stereo_resolution"):
+        EgoDepthConfig(stereo_resolution="coarse")
     with pytest.raises(TypeError, match="train_egodepth"):
         train(EgoDepthConfig(**BASE, calib=str(seq["calib_dir"])), seq["data"], tmp_path / "f", progress=False)
     path = tmp_path / "cfg.toml"
