@@ -196,7 +196,7 @@ def egodepth_loss(out_left: Mapping, out_right: Mapping, batch: Mapping, num_bin
             "temporal": temporal,
             "stereo": stereo_census_loss(census["left"], census["right"], sdl, sdr, charbonnier_eps,
                                          cx_off * scale_x).mean(),
-            "consistency": lr_consistency_loss(dl, dr, cx_off * scale_x).mean(),
+            "consistency": lr_consistency_loss(dl, dr, cx_off * (dl.shape[3] / size[1])).mean(),
             "smoothness": charbonnier_smoothness_torch(torch.cat([dl, dr], 1), smooth_eps, True).mean(),
         }
         for t in EGODEPTH_TERMS:

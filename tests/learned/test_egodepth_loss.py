@@ -199,3 +199,22 @@ def test_outside_term_measures_how_far_warped_events_leave_the_image():
     assert terms["loss"].item() == pytest.approx(without["loss"].item() + 2.0 * terms["outside"].item(), rel=1e-12)
     with pytest.raises(ValueError, match="lambda_outside"):
         egodepth_loss(moving, moving, b, 5, lambda_outside=-1.0)
+
+
+def test_consistency_uses_each_scales_own_principal_point_offset():
+    """cx_offset_px (cx_left - cx_right, input px) enters the consistency term of a scale in that scale's
+    pixels, whichever grid the stereo term uses."""
+    from learned.stereo_loss import lr_consistency_loss
+
+    rng = np.random.default_rng(7)
+    b = _shifted_stereo_batch(2) | {"cx_offset_px": torch.tensor([1.5], dtype=torch.float64)}
+    grids = ((8, 16), (32, 64))
+    dl = [torch.tensor(rng.uniform(0.5, 2.0, size=(1, 1, h, w))) for h, w in grids]
+    dr = [torch.tensor(rng.uniform(0.5, 2.0, size=(1, 1, h, w))) for h, w in grids]
+    pose = torch.zeros(1, 6, dtype=torch.float64)
+    for res in ("input", "scale"):
+        terms = egodepth_loss({"disparity": dl, "pose": pose}, {"disparity": dr, "pose": pose}, b, 5,
+                              census_window=3, stereo_resolution=res, backend="torch")
+        for s, (_h, w) in enumerate(grids):
+            want = lr_consistency_loss(dl[s], dr[s], 1.5 * w / 64).mean()
+            assert terms[f"consistency_{s}"].item() == pytest.approx(want.item(), rel=1e-12), (res, s)
