@@ -35,7 +35,9 @@ Method (deterministic: no random start; the dither below is seeded):
 6. **No motion.** A solution lowering the loss by less than ``min_improvement`` of its zero-flow
    value is replaced by zero flow. Where a full-resolution level before the final one already ends
    worse than zero flow (``no_motion_exit_ratio``), the finer levels are skipped and no motion is
-   reported.
+   reported. A solution that does not sharpen the image of warped events (``min_sharpening``) is
+   replaced by zero flow too: without the discontinuity of integer coordinates at zero flow, a static
+   window's loss can fall by a few per cent for a spurious flow that blurs the image.
 7. **Dense output.** The final grid's bilinear field, continued beyond the outermost patch centres
    along their (limited) slope rather than held (``border_extrapolation``), and at motion boundaries
    refined in 8 px blocks, each taking one of its four patch centres' flows where that scores better
@@ -96,6 +98,13 @@ class PatchFlowConfig:
         patches with events, at least this many events (sparse windows keep a coarser field).
     min_improvement: a solution that lowers the loss by less than this fraction of its zero-flow value
         is replaced by zero flow (no motion explains the events as well).
+    min_sharpening: a solution whose image of warped events (at the window's middle, bilinear on a
+        half-resolution grid, which blurs by about a pixel) has less than this times the variance of
+        zero flow's is replaced by zero flow (0 disables it). Measured: static scenes with sub-pixel
+        coordinates (``make_window("static")`` seeds 0-5, each event moved by up to 0.5 px) found
+        spurious 22-28 px flows lowering the loss by 2.4-6.7 %, at ratios 0.942-0.957 (seed 0 was
+        reported as 13 px of motion before this check); the bundled recording's 76 windows with motion
+        1.03 or more; the moving synthetic scenes 2.4-2.8. About 0.2 ms per 30k-event window.
     search_range_px, search_steps: constant flows on a ``search_steps`` x ``search_steps`` grid
         within +-``search_range_px`` pixels per window are scored on the first patch grid; the best
         over the image starts the global flow, and each patch with at least ``search_min_events``
@@ -169,6 +178,7 @@ class PatchFlowConfig:
     ftol: float = 1e-6
     min_events: int = 100
     min_improvement: float = 0.05
+    min_sharpening: float = 1.0
     min_events_per_patch: float = 20.0
     search_range_px: float = 24.0
     search_steps: int = 9
@@ -221,6 +231,8 @@ class PatchFlowConfig:
             raise ValueError("refine_block_px and refine_min_diff_px must be >= 0")
         if not (self.propagation_min_diff_px >= 0 and self.final_min_diff_px >= 0):
             raise ValueError("propagation_min_diff_px and final_min_diff_px must be >= 0")
+        if not (self.min_sharpening >= 0 and math.isfinite(self.min_sharpening)):
+            raise ValueError(f"min_sharpening must be a finite number >= 0, got {self.min_sharpening}")
         if self.final_context_rings < 0 or not self.no_motion_exit_ratio >= 0:
             raise ValueError("final_context_rings and no_motion_exit_ratio must be >= 0")
 
@@ -825,6 +837,11 @@ class PatchFlowSolver:
             # the motion does not explain the events better than no motion: report no motion
             params = np.zeros_like(params)
             loss_after = loss_before
+        elif c.min_sharpening > 0 and np.any(params):
+            su, sv = report.sampler.flow(params)
+            if _sharpening(events.x, events.y, tau, su, sv, h, w) < c.min_sharpening:
+                params = np.zeros_like(params)  # a lower loss, but a blurrier image: no motion
+                loss_after = loss_before
         dense = self._dense(final_grid, params)
         affine = self._affine_dense(final_grid, events, params, report, loss_after) if np.any(params) else None
         if affine is not None:
@@ -1010,3 +1027,34 @@ def solve_patch_flow(events: Events, t0_s: float, t1_s: float, sensor_size: tupl
                      config: PatchFlowConfig = PatchFlowConfig()) -> FlowResult:
     """Per-patch flow of one window (see the module docstring); returns a :class:`FlowResult`."""
     return PatchFlowSolver(sensor_size, config).solve(events, t0_s, t1_s)
+
+
+@njit(cache=True, error_model="numpy")
+def _sharpening(x, y, tau, u, v, h, w):
+    """Variance of the image of events warped by ``(u, v)`` (px per window) to the window's middle,
+    over that of the unwarped events, both splatted bilinearly on the (h / 2, w / 2) grid (full-res
+    pixel x at ``(x + 0.5) / 2 - 0.5``; weight outside the image dropped). 0 when nothing lands."""
+    h2, w2 = (h + 1) // 2, (w + 1) // 2
+    before = np.zeros((h2, w2))
+    after = np.zeros((h2, w2))
+    for i in range(x.shape[0]):
+        for k in range(2):
+            img = before if k == 0 else after
+            dt = 0.5 - tau[i]
+            xs = (x[i] + (dt * u[i] if k else 0.0) + 0.5) * 0.5 - 0.5
+            ys = (y[i] + (dt * v[i] if k else 0.0) + 0.5) * 0.5 - 0.5
+            x0 = int(np.floor(xs))
+            y0 = int(np.floor(ys))
+            fx = xs - x0
+            fy = ys - y0
+            for dy in range(2):
+                yy = y0 + dy
+                if yy < 0 or yy >= h2:
+                    continue
+                wy = fy if dy else 1.0 - fy
+                for dx in range(2):
+                    xx = x0 + dx
+                    if 0 <= xx < w2:
+                        img[yy, xx] += wy * (fx if dx else 1.0 - fx)
+    vb = before.var()
+    return after.var() / vb if vb > 0 else 0.0

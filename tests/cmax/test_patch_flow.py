@@ -399,3 +399,38 @@ def test_solver_smoothness_kernel_equals_charbonnier_smoothness(shape):
     expected, expected_grad = charbonnier_smoothness(field, 0.05, 0.003 / 99)
     assert value == pytest.approx(expected, rel=1e-13, abs=1e-300)
     np.testing.assert_allclose(grad, start + expected_grad, rtol=0, atol=1e-14)
+
+
+def test_zero_motion_with_sub_pixel_coordinates_gives_zero_flow(windows):
+    """Rectified events are not on integer pixel centres, where zero flow is a strict minimum of the loss:
+    on the static scene with each event moved by up to 0.5 px, the solution of seed 0 lowers the loss by
+    6.7 % with a spurious ~13 px flow that blurs the image. min_sharpening reports no motion instead."""
+    win = make_window("static", SHAPE, max_events=30000, seed=0)
+    e = win.events
+    rng = np.random.default_rng(0)
+    sub = from_arrays(e.x + rng.uniform(-0.5, 0.5, e.x.shape).astype(np.float32),
+                      e.y + rng.uniform(-0.5, 0.5, e.y.shape).astype(np.float32), e.t, e.p, sensor_size=SHAPE)
+    result = PatchFlowSolver(SHAPE).solve(sub, win.t0_s, win.t1_s)
+    assert result.status == "ok"
+    assert np.abs(result.flow_px_per_s).max() * (win.t1_s - win.t0_s) < 0.05
+    off = PatchFlowSolver(SHAPE, PatchFlowConfig(min_sharpening=0.0)).solve(sub, win.t0_s, win.t1_s)
+    assert np.abs(off.flow_px_per_s).max() * (win.t1_s - win.t0_s) > 5.0  # the check is what removes it
+    # a moving scene sharpens by far more than the threshold, so its solution is kept
+    moving = windows["translation"]
+    kept = PatchFlowSolver(SHAPE).solve(moving.events, moving.t0_s, moving.t1_s)
+    assert relative_aee(kept, moving) <= 0.05
+
+
+def test_sharpening_ratio_equals_the_half_resolution_image_of_warped_events():
+    from cmax.patch_flow import _sharpening
+
+    rng = np.random.default_rng(9)
+    n, h, w = 3000, 31, 40
+    x, y = rng.uniform(-2, w + 1, n), rng.uniform(-2, h + 1, n)
+    tau, u, v = rng.uniform(0, 1, n), rng.normal(0, 4, n), rng.normal(0, 4, n)
+    half = ((h + 1) // 2, (w + 1) // 2)
+    xs, ys = (x + 0.5) / 2 - 0.5, (y + 0.5) / 2 - 0.5
+    want = iwe(xs, ys, tau, u / 2, v / 2, 0.5, half).var() / iwe(xs, ys, tau, 0 * u, 0 * v, 0.5, half).var()
+    assert _sharpening(x, y, tau, u, v, h, w) == pytest.approx(want, rel=1e-10)
+    with pytest.raises(ValueError, match="min_sharpening"):
+        PatchFlowConfig(min_sharpening=-1.0)
