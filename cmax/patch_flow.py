@@ -104,7 +104,7 @@ class PatchFlowConfig:
         coordinates (``make_window("static")`` seeds 0-5, each event moved by up to 0.5 px) found
         spurious 22-28 px flows lowering the loss by 2.4-6.7 %, at ratios 0.942-0.957 (seed 0 was
         reported as 13 px of motion before this check); the bundled recording's 76 windows with motion
-        1.03 or more; the moving synthetic scenes 2.4-2.8. About 0.2 ms per 30k-event window.
+        1.03 or more; the moving synthetic scenes 2.4-2.8. About 0.6 ms per 30k-event window.
     search_range_px, search_steps: constant flows on a ``search_steps`` x ``search_steps`` grid
         within +-``search_range_px`` pixels per window are scored on the first patch grid; the best
         over the image starts the global flow, and each patch with at least ``search_min_events``
