@@ -60,7 +60,7 @@ from scipy.optimize import minimize
 from threadpoolctl import ThreadpoolController
 
 from .events import Events
-from .loss_kernels import TimestampLoss
+from .loss_kernels import TimestampLoss, splat
 from .patch_model import MODELS, PatchGrid, PatchSampler
 from .patch_scores import constant_patch_scores, patch_scores
 from .smoothness import charbonnier_smoothness
@@ -104,7 +104,7 @@ class PatchFlowConfig:
         coordinates (``make_window("static")`` seeds 0-5, each event moved by up to 0.5 px) found
         spurious 22-28 px flows lowering the loss by 2.4-6.7 %, at ratios 0.942-0.957 (seed 0 was
         reported as 13 px of motion before this check); the bundled recording's 76 windows with motion
-        1.03 or more; the moving synthetic scenes 2.4-2.8. About 0.6 ms per 30k-event window.
+        1.03 or more; the moving synthetic scenes 2.4-2.8. About 0.8 ms per 30k-event window.
     search_range_px, search_steps: constant flows on a ``search_steps`` x ``search_steps`` grid
         within +-``search_range_px`` pixels per window are scored on the first patch grid; the best
         over the image starts the global flow, and each patch with at least ``search_min_events``
@@ -1029,32 +1029,13 @@ def solve_patch_flow(events: Events, t0_s: float, t1_s: float, sensor_size: tupl
     return PatchFlowSolver(sensor_size, config).solve(events, t0_s, t1_s)
 
 
-@njit(cache=True, error_model="numpy")
-def _sharpening(x, y, tau, u, v, h, w):
+def _sharpening(x, y, tau, u, v, h, w) -> float:
     """Variance of the image of events warped by ``(u, v)`` (px per window) to the window's middle,
-    over that of the unwarped events, both splatted bilinearly on the (h / 2, w / 2) grid (full-res
-    pixel x at ``(x + 0.5) / 2 - 0.5``; weight outside the image dropped). 0 when nothing lands."""
-    h2, w2 = (h + 1) // 2, (w + 1) // 2
-    before = np.zeros((h2, w2))
-    after = np.zeros((h2, w2))
-    for i in range(x.shape[0]):
-        for k in range(2):
-            img = before if k == 0 else after
-            dt = 0.5 - tau[i]
-            xs = (x[i] + (dt * u[i] if k else 0.0) + 0.5) * 0.5 - 0.5
-            ys = (y[i] + (dt * v[i] if k else 0.0) + 0.5) * 0.5 - 0.5
-            x0 = int(np.floor(xs))
-            y0 = int(np.floor(ys))
-            fx = xs - x0
-            fy = ys - y0
-            for dy in range(2):
-                yy = y0 + dy
-                if yy < 0 or yy >= h2:
-                    continue
-                wy = fy if dy else 1.0 - fy
-                for dx in range(2):
-                    xx = x0 + dx
-                    if 0 <= xx < w2:
-                        img[yy, xx] += wy * (fx if dx else 1.0 - fx)
-    vb = before.var()
-    return after.var() / vb if vb > 0 else 0.0
+    over that of the unwarped events, both splatted bilinearly (:func:`cmax.loss_kernels.splat`) on the
+    (h / 2, w / 2) grid (full-res pixel x at ``(x + 0.5) / 2 - 0.5``). 0 when nothing lands."""
+    half = ((h + 1) // 2, (w + 1) // 2)
+    xs = (np.asarray(x, np.float64) + 0.5) * 0.5 - 0.5
+    ys = (np.asarray(y, np.float64) + 0.5) * 0.5 - 0.5
+    dt = 0.5 * (0.5 - np.asarray(tau, np.float64))
+    vb = splat(xs, ys, half)[0].var()
+    return float(splat(xs + dt * u, ys + dt * v, half)[0].var() / vb) if vb > 0 else 0.0
