@@ -1,26 +1,39 @@
 """Stereo egomotion: the monocular rigid solve of the left window, made metric by the right window.
 
 The monocular solve (:class:`cmax.egomotion.EgomotionSolver`) gives ``w``, the direction of ``v``
-(|v| = 1 m/s by convention) and the inverse depth ``rho_1`` for that speed. The true speed ``k`` (m/s)
-makes the inverse depth ``rho = rho_1 / k`` (1/m) and, in a rectified pair with baseline ``b`` (the
-right camera at +b along x), the disparity ``d = fx b rho = fx b rho_1 / k``: a left pixel (x, y) is
-seen by the right camera at ``(x - (cx_l - cx_r) - d, y)``.
+(|v| = 1 m/s by convention), the inverse depth ``rho_1`` for that speed and the window's dense flow.
+In a rectified pair with baseline ``b`` (the right camera at +b along x) a left pixel (x, y) at
+inverse depth ``rho`` (1/m) is seen by the right camera at ``(x - (cx_l - cx_r) - d, y)`` with the
+disparity ``d = fx b rho``. Two ways to make depth and speed metric (``depth_method``):
 
-``k`` is found by maximising the normalised cross-correlation of two motion-compensated images at
-the middle of the window: the left events warped by their flow and shifted by their disparity, and
-the right events warped by the flow at their own pixel (the same rigid motion seen from 10 cm away;
-the small ``w x b`` and disparity terms of the right flow are neglected), both splatted per
-polarity (:func:`cmax.loss_kernels.splat`) and blurred by ``blur_px``. Candidates ``k`` lie on a
-geometric grid; the best is refined by a parabola in ``log k``. Then ``v = k v_1`` (m/s) and
-``inverse_depth = rho_1 / k`` (1/m) are metric. Finally each ``patch_px`` patch scales its inverse
-depth by the factor (0.4 to 2.5) whose disparity correlates the two images best on that patch (plain
-stereo matching, started from the monocular depth), interpolated bilinearly between patch centres;
-the speed becomes the event-weighted median over the refined patches of ``k / factor`` (the monocular
-depth's error in shape would otherwise bias the single ``k``).
+``"matching"`` (the default): the left and the right events are warped by the window's flow to its
+start (the right events by the flow at their own pixel: the same rigid motion seen from 10 cm away;
+the small ``w x b`` and disparity terms of the right flow are neglected), splatted per polarity
+(:func:`cmax.loss_kernels.splat`) and blurred by ``blur_px``; the two sharp images are matched
+(:func:`cmax.stereo_matching.match_disparity`: windowed NCC, shiftable windows, sub-pixel parabola).
+Matched pixels give ``rho = d / (fx b)``; the others take the nearest matched pixel's disparity.
+The speed is the median over the matched event pixels of ``rho_1 / rho`` (``v = speed v_1``); the
+depth does not depend on the monocular depth at all (whose shape follows the monocular direction's
+error). Flagged ``stereo_ambiguous`` when fewer than ``min_matched_fraction`` of the left event
+pixels are matched or their median correlation is below ``min_median_ncc``.
+
+``"scale"`` (before 2026-12-13): ``k`` (m/s) is found by maximising the normalised
+cross-correlation of the two motion-compensated images at the middle of the window, the left one
+shifted by the disparity ``fx b rho_1 / k``; candidates ``k`` lie on a geometric grid, the best
+refined by a parabola in ``log k``. Then ``v = k v_1`` and ``inverse_depth = rho_1 / k``; each
+``patch_px`` patch scales its inverse depth by the factor (0.4 to 2.5) whose disparity correlates the
+two images best on that patch, interpolated bilinearly between patch centres; the speed becomes the
+event-weighted median over the refined patches of ``k / factor``. Flagged ``stereo_ambiguous`` when
+the correlation peak is at the edge of the speed grid or not above the zero-disparity correlation.
+
+Measured on the simulator's stereo sequences (``python benchmarks/stereo_depth.py``, 2 s of
+``indoor_flying`` and ``outdoor_driving``, seeds 1 / 2, 16 windows each), mean depth error at 10 m,
+``"scale"`` -> ``"matching"``: indoor dt = 4 3.36 -> 0.40 m / 2.03 -> 0.43 m (single windows of the
+old method were 38 and 19 m off), indoor dt = 1 0.91 -> 0.55 m / 1.74 -> 0.40 m, driving dt = 1
+1.10 -> 0.65 m / 1.91 -> 0.89 m (mean GT depths 3.9-4.1 m indoors, 6.7 m driving).
 
 Flags (the monocular result is returned, scale unknown, depth stored as relative): ``no_right_events``
-(fewer than ``min_events`` right events), ``stereo_ambiguous`` (the correlation peak is at the edge of
-the speed grid or not above the zero-disparity correlation); and the monocular flags.
+(fewer than ``min_events`` right events), ``stereo_ambiguous`` (above); and the monocular flags.
 """
 
 from __future__ import annotations
@@ -36,8 +49,12 @@ from .egomotion import EgomotionConfig, EgomotionResult, EgomotionSolver
 from .events import Events
 from .loss_kernels import sample, splat
 from .patch_model import PatchGrid
+from .stereo_matching import fill_nearest, match_disparity
 
-__all__ = ["DEFAULT_SPEEDS_M_PER_S", "StereoEgomotionSolver"]
+__all__ = ["DEPTH_METHODS", "DEFAULT_SPEEDS_M_PER_S", "StereoEgomotionSolver"]
+
+#: The ways to make the monocular solve metric (see the module docstring).
+DEPTH_METHODS = ("matching", "scale")
 
 #: Candidate camera speeds of the scale search: 1 cm/s to 30 m/s, 97 steps (about 8.7 % apart).
 DEFAULT_SPEEDS_M_PER_S = np.geomspace(0.01, 30.0, 97)
@@ -62,14 +79,25 @@ class StereoEgomotionSolver:
         config: the monocular solver's settings (default :class:`EgomotionConfig`).
         speeds_m_per_s: the candidate speeds (m/s; default :data:`DEFAULT_SPEEDS_M_PER_S`).
         blur_px: Gaussian blur of the compared images.
-        patch_px: patches of the per-patch depth refinement.
+        patch_px: patches of the per-patch depth refinement (``"scale"``).
+        depth_method: ``"matching"`` (default) or ``"scale"`` (module docstring).
+        max_disparity_px, match_radius, match_shift_window, match_min_ncc: the matching's disparity range
+            (px; default 48, at most the image width less one: 48 px is 0.45 m at MVSEC's 226 px x 10 cm),
+            window radius, shiftable-window size and matching threshold
+            (:func:`cmax.stereo_matching.match_disparity`); min_matched_fraction: the share of the left
+            event pixels that must be matched, and min_median_ncc the median correlation over them
+            (else ``stereo_ambiguous``). Measured: the simulator's stereo windows match 93-99.6 % of
+            their event pixels at median correlations 0.93-0.985; a right window of another texture
+            "matched" 43 % at a median of 0.58.
     """
 
     method = "stereo-egomotion"
 
     def __init__(self, left: PinholeCamera, right: PinholeCamera, right_source=None,
                  config: EgomotionConfig | None = None, speeds_m_per_s=None, blur_px: float = 1.0,
-                 patch_px: int = 32) -> None:
+                 patch_px: int = 32, depth_method: str = "matching", max_disparity_px: int | None = None,
+                 match_radius: int = 11, match_shift_window: int = 11, match_min_ncc: float = 0.5,
+                 min_matched_fraction: float = 0.2, min_median_ncc: float = 0.7) -> None:
         config = EgomotionConfig() if config is None else config
         speeds_m_per_s = DEFAULT_SPEEDS_M_PER_S if speeds_m_per_s is None else speeds_m_per_s
         if left.sensor_size != right.sensor_size:
@@ -93,6 +121,36 @@ class StereoEgomotionSolver:
         self.refine_factors = np.geomspace(0.4, 2.5, 33)
         self.refine_min_events = 50
         self.refine_min_ncc = 0.2
+        if depth_method not in DEPTH_METHODS:
+            raise ValueError(f"unknown depth_method {depth_method!r}; use one of {DEPTH_METHODS}")
+        width = left.sensor_size[1]
+        if max_disparity_px is None:
+            max_disparity_px = min(48, width - 1)
+        if not 2 <= int(max_disparity_px) < width:
+            raise ValueError(f"max_disparity_px must be in [2, {width}) (the image width), got {max_disparity_px}")
+        if int(match_radius) < 1 or int(match_shift_window) < 1:
+            raise ValueError("match_radius and match_shift_window must be >= 1")
+        if not (-1.0 <= match_min_ncc <= 1.0 and -1.0 <= min_median_ncc <= 1.0 and 0.0 <= min_matched_fraction <= 1.0):
+            raise ValueError("match_min_ncc and min_median_ncc must be in [-1, 1], min_matched_fraction in [0, 1]")
+        self.depth_method = depth_method
+        self.max_disparity_px = int(max_disparity_px)
+        self.match_radius = int(match_radius)
+        self.match_shift_window = int(match_shift_window)
+        self.match_min_ncc = float(match_min_ncc)
+        self.min_matched_fraction = float(min_matched_fraction)
+        self.min_median_ncc = float(min_median_ncc)
+
+    def settings(self) -> dict:
+        """The stereo step's settings (plain values, for result-file attributes)."""
+        out = {"depth_method": self.depth_method, "blur_px": self.blur_px}
+        if self.depth_method == "matching":
+            out.update(max_disparity_px=self.max_disparity_px, match_radius=self.match_radius,
+                       match_shift_window=self.match_shift_window, match_min_ncc=self.match_min_ncc,
+                       min_matched_fraction=self.min_matched_fraction, min_median_ncc=self.min_median_ncc)
+        else:
+            out.update(patch_px=self.patch_px, speeds_m_per_s=[float(self.speeds[0]), float(self.speeds[-1]),
+                                                                 int(self.speeds.size)])
+        return out
 
     def _right_events(self, t0_s: float, t1_s: float) -> Events:
         src = self.right_source
@@ -152,27 +210,67 @@ class StereoEgomotionSolver:
         if len(right) < max(1, self.config.min_events):
             return replace(mono, status="no_right_events", seconds=time.perf_counter() - start)
         duration = float(t1_s) - float(t0_s)
-        shape = self.left.sensor_size
         flow = mono.flow_px_per_s.astype(np.float64)
+        if self.depth_method == "matching":
+            return self._matching(mono, events, right, float(t0_s), duration, flow, start)
+        return self._scale(mono, events, right, float(t0_s), duration, flow, start)
+
+    def _image(self, xw, yw, pol) -> np.ndarray:
+        img = splat(xw, yw, self.left.sensor_size, pol, num_channels=2)
+        return gaussian_filter(img, (0, self.blur_px, self.blur_px)) if self.blur_px > 0 else img
+
+    @staticmethod
+    def _warped(ev: Events, flow: np.ndarray, t0_s: float, duration: float, tau_ref: float):
+        """Events warped to ``tau_ref`` (normalised window time) by ``flow`` (px/s) at their own pixel:
+        (x', y', polarity channel, x, y)."""
+        x = ev.x.astype(np.float64)
+        y = ev.y.astype(np.float64)
+        tau = (ev.t - t0_s) / duration
+        pol = (ev.p <= 0).astype(np.int64)
+        dt = (tau_ref - tau) * duration
+        return x + dt * sample(flow[0], x, y), y + dt * sample(flow[1], x, y), pol, x, y
+
+    def _matching(self, mono: EgomotionResult, events: Events, right: Events, t0_s: float, duration: float,
+                  flow: np.ndarray, start: float) -> EgomotionResult:
+        h, w = self.left.sensor_size
+        lx, ly, lpol, x0, y0 = self._warped(events, flow, t0_s, duration, 0.0)
+        rx, ry, rpol, _, _ = self._warped(right, flow, t0_s, duration, 0.0)
+        shift = self.left.cx - self.right.cx
+        fb = self.left.fx * self.right.baseline_m
+        disparity, peak = match_disparity(self._image(lx - shift, ly, lpol), self._image(rx, ry, rpol),
+                                          self.max_disparity_px, self.match_radius, self.match_shift_window,
+                                          self.match_min_ncc)
+        ix = np.clip(np.round(x0).astype(np.int64), 0, w - 1)
+        iy = np.clip(np.round(y0).astype(np.int64), 0, h - 1)
+        pixels = np.zeros((h, w), bool)
+        pixels[iy, ix] = True
+        matched = pixels & np.isfinite(disparity)
+        fraction = float(matched.sum()) / max(1, int(pixels.sum()))
+        extras = {"stereo_matched_fraction": np.float64(fraction),
+                  "stereo_ncc": np.float64(np.median(peak[matched])) if matched.any() else np.float64(np.nan)}
+        if fraction < self.min_matched_fraction or not matched.any() or not extras["stereo_ncc"] >= self.min_median_ncc:
+            return replace(mono, status="stereo_ambiguous", seconds=time.perf_counter() - start,
+                           extras={**mono.extras, **extras})
+        inverse_depth = fill_nearest(np.where(matched, disparity, np.nan)) / fb
         rho1 = mono.inverse_depth.astype(np.float64)
+        ratio = rho1[matched] / (disparity[matched] / fb)
+        ratio = ratio[np.isfinite(ratio) & (ratio > 0)]
+        speed = float(np.median(ratio)) if ratio.size else float("nan")
+        extras["stereo_speed_m_per_s"] = np.float64(speed)
+        if not np.isfinite(speed):  # the monocular depth has no positive value where matched: keep |v| = 1
+            return replace(mono, status="stereo_ambiguous", seconds=time.perf_counter() - start,
+                           extras={**mono.extras, **extras})
+        return replace(mono, linear_velocity=mono.linear_velocity * speed,
+                       inverse_depth=inverse_depth.astype(np.float32), metric=True,
+                       seconds=mono.seconds + time.perf_counter() - start, extras={**mono.extras, **extras})
 
-        def prep(ev: Events):
-            x = ev.x.astype(np.float64)
-            y = ev.y.astype(np.float64)
-            tau = (ev.t - float(t0_s)) / duration
-            pol = (ev.p <= 0).astype(np.int64)
-            u = sample(flow[0], x, y)
-            v = sample(flow[1], x, y)
-            return x + (0.5 - tau) * u * duration, y + (0.5 - tau) * v * duration, pol, x, y
-
-        lx, ly, lpol, x0, y0 = prep(events)
-        rx, ry, rpol, _, _ = prep(right)
+    def _scale(self, mono: EgomotionResult, events: Events, right: Events, t0_s: float, duration: float,
+               flow: np.ndarray, start: float) -> EgomotionResult:
+        rho1 = mono.inverse_depth.astype(np.float64)
+        lx, ly, lpol, x0, y0 = self._warped(events, flow, t0_s, duration, 0.5)
+        rx, ry, rpol, _, _ = self._warped(right, flow, t0_s, duration, 0.5)
         lrho = sample(rho1, x0, y0)
-
-        def image(xw, yw, pol):
-            img = splat(xw, yw, shape, pol, num_channels=2)
-            return gaussian_filter(img, (0, self.blur_px, self.blur_px)) if self.blur_px > 0 else img
-
+        image = self._image
         target = image(rx, ry, rpol)
         shift = self.left.cx - self.right.cx
         fb = self.left.fx * self.right.baseline_m

@@ -49,8 +49,9 @@ Output, in ``out_dir`` (written atomically; nothing half-written):
      "figures": ["figures/window_00012.png", ...]}
 
   read by :func:`eval.tables.load_results`.
-* ``figures/``: a few windows (:func:`eval.figures.save_window_figure`) and, with egomotion, the
-  trajectory (:func:`eval.figures.save_trajectory_figure`).
+* ``figures/``: a few windows (:func:`eval.figures.save_window_figure`), with depth their depth maps
+  (``depth_KKKKK.png``, :func:`eval.figures.save_depth_figure`) and, with egomotion, the trajectory
+  (:func:`eval.figures.save_trajectory_figure`).
 * ``.evaluate_parts/``: the per-window cache (``manifest.json`` and ``windows.jsonl``, one JSON
   record per finished window). ``resume=True`` reuses it when the inputs and settings are unchanged
   (otherwise an error says what changed); without ``resume`` it is discarded.
@@ -465,29 +466,44 @@ class _Parts:
 
 # ------------------------------------------------------------------------------------------ depth, egomotion
 
-def _evaluate_depth(inp: _Inputs, ks: list[int], key: str) -> dict | None:
+def _depth_frame(inp: _Inputs, k: int, key: str, dts: np.ndarray, half: float):
+    """(predicted depth [m], GT depth [m], event mask) of window ``k`` (the GT depth frame nearest its
+    start), or None where no GT depth frame is within half a depth period or the window has no event."""
+    t0, t1, _, e0, e1 = inp.window(k)
+    j = int(np.argmin(np.abs(dts - t0)))
+    if abs(dts[j] - t0) > half or e1 <= e0:
+        return None
+    pred = np.asarray(inp.pred.extras[key][k], dtype=np.float64)
+    if key == "inverse_depth":
+        with np.errstate(divide="ignore"):
+            pred = np.where(pred > 0, 1.0 / pred, np.inf)
+    ev = inp.events(e0, e1)
+    mask = event_count_image(ev.x, ev.y, inp.sensor_size) > 0
+    return pred, inp.gt.depth(j), mask
+
+
+def _depth_times(inp: _Inputs):
+    """(GT depth timestamps, half their median spacing), or None without GT depth."""
     if not isinstance(inp.gt, MvsecGT) or not inp.gt.has("depth_image_rect"):
         return None
     dts = inp.gt.depth_ts
     if dts.size == 0:
         return None
-    half = 0.5 * float(np.median(np.diff(dts))) if dts.size > 1 else float("inf")
-    arr = inp.pred.extras[key]
+    return dts, 0.5 * float(np.median(np.diff(dts))) if dts.size > 1 else float("inf")
+
+
+def _evaluate_depth(inp: _Inputs, ks: list[int], key: str) -> dict | None:
+    times = _depth_times(inp)
+    if times is None:
+        return None
     per_frame, skipped = [], {}
     for k in ks:
-        t0, t1, _, e0, e1 = inp.window(k)
-        j = int(np.argmin(np.abs(dts - t0)))
-        if abs(dts[j] - t0) > half or e1 <= e0:
+        frame = _depth_frame(inp, k, key, *times)
+        if frame is None:
             skipped["no_gt_depth_or_events"] = skipped.get("no_gt_depth_or_events", 0) + 1
             continue
-        pred = np.asarray(arr[k], dtype=np.float64)
-        if key == "inverse_depth":
-            with np.errstate(divide="ignore"):
-                pred = np.where(pred > 0, 1.0 / pred, np.inf)
-        ev = inp.events(e0, e1)
-        mask = event_count_image(ev.x, ev.y, inp.sensor_size) > 0
         try:
-            per_frame.append(depth_errors(pred, inp.gt.depth(j), mask, _DEPTH_THRESHOLDS))
+            per_frame.append(depth_errors(*frame, _DEPTH_THRESHOLDS))
         except MetricsError:
             skipped["nonfinite_prediction"] = skipped.get("nonfinite_prediction", 0) + 1
     if not per_frame:
@@ -496,6 +512,26 @@ def _evaluate_depth(inp: _Inputs, ks: list[int], key: str) -> dict | None:
     return {"depth": {str(int(c)): v["error_m"] for c, v in agg.items()},
             "details": {"source_key": key, "per_threshold": {str(int(c)): v for c, v in agg.items()},
                         "skipped": skipped}}
+
+
+def _depth_figures(inp: _Inputs, ks: list[int], key: str, out_dir: Path, count: int, sequence: str,
+                   method: str) -> list[str]:
+    from eval.figures import save_depth_figure
+
+    times = _depth_times(inp)
+    if times is None:
+        return []
+    written = []
+    for k in _pick(ks, count):
+        frame = _depth_frame(inp, k, key, *times)
+        if frame is None:
+            continue
+        t0, t1, first, _, _ = inp.window(k)
+        rel = Path("figures") / f"depth_{k:05d}.png"
+        save_depth_figure(out_dir / rel, frame[1], frame[0], frame[2], max_depth_m=max(_DEPTH_THRESHOLDS),
+                          title=f"{method} on {sequence}, window {k} (frame {first}, {1e3 * (t1 - t0):.1f} ms)")
+        written.append(str(rel))
+    return written
 
 
 def _evaluate_egomotion(inp: _Inputs, ks: list[int]) -> dict | None:
@@ -711,6 +747,8 @@ def evaluate_flow(data_path, gt_path, pred_path, dt: int, protocol: str | FlowPr
                 if "depth" in d:
                     metrics["depth"] = d["depth"]
                 metrics["depth_details"] = d["details"]
+                if figures > 0:
+                    fig_paths += _depth_figures(inp, eligible, depth_key, out_dir, figures, sequence, method)
         if "angular_velocity_rad_per_s" in inp.pred.extras:
             e = _evaluate_egomotion(inp, eligible)
             if e is not None and "egomotion" in e:

@@ -28,6 +28,7 @@ __all__ = [
     "FigureError",
     "add_color_wheel_inset",
     "flow_panel",
+    "save_depth_figure",
     "save_figure_png",
     "save_flow_figure",
     "save_trajectory_figure",
@@ -196,6 +197,55 @@ def save_window_figure(path: str | os.PathLike, gt_px, pred_px, event_count, eva
             ax.set_title(f"{label}\nvariance {img.var():.3g}", fontsize=8)
             ax.set_xticks([])
             ax.set_yticks([])
+    if title:
+        fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    return save_figure_png(fig, path)
+
+
+def save_depth_figure(path: str | os.PathLike, gt_m, pred_m, event_mask, *, max_depth_m: float = 30.0,
+                      title: str | None = None) -> Path:
+    """PNG of one window's depth: GT and predicted depth [m] at the pixels with events (one colour scale,
+    0 to the 99th percentile of the GT there, at most ``max_depth_m``), and the absolute error where GT
+    depth is below ``max_depth_m`` (the pixels of the depth error at that threshold, whose mean the
+    panel's title gives).
+
+    ``gt_m``, ``pred_m``: (H, W) metres (NaN / inf in GT: no GT; inf in the prediction: at infinity);
+    ``event_mask``: (H, W) bool or event counts.
+    """
+    plt = _pyplot()
+    gt = np.asarray(gt_m, dtype=np.float64)
+    pred = np.asarray(pred_m, dtype=np.float64)
+    if gt.ndim != 2 or pred.shape != gt.shape:
+        raise FigureError(f"gt_m and pred_m must be (H, W) of one shape, got {gt.shape} and {pred.shape}")
+    ev = _mask("event_mask", np.asarray(event_mask) > 0, gt.shape)
+    if not max_depth_m > 0:
+        raise FigureError(f"max_depth_m must be positive, got {max_depth_m}")
+    with np.errstate(invalid="ignore"):
+        has_gt = np.isfinite(gt) & (gt > 0)
+        evaluated = ev & has_gt & (gt < max_depth_m)
+    err = np.where(evaluated, np.abs(gt - pred), np.nan)
+    h, w = gt.shape
+    fig, axes = plt.subplots(1, 3, figsize=(3.2 * 3, 3.2 * h / w + 0.9), squeeze=False)
+    axes = axes[0]
+    cmap = plt.get_cmap("viridis_r").with_extremes(bad="black", over="white")
+    shown = gt[ev & has_gt]
+    top = min(float(max_depth_m), float(np.percentile(shown, 99))) if shown.size else float(max_depth_m)
+    for ax, img, label in ((axes[0], np.where(ev & has_gt, gt, np.nan), "GT depth [m] (pixels with events)"),
+                           (axes[1], np.where(ev, pred, np.nan), "predicted depth [m]")):
+        im = ax.imshow(img, cmap=cmap, vmin=0, vmax=top if top > 0 else 1.0, interpolation="nearest")
+        ax.set_title(label, fontsize=8)
+        fig.colorbar(im, ax=ax, fraction=0.046, pad=0.02, extend="max")
+    vals = err[np.isfinite(err)]
+    top = float(np.percentile(vals, 99)) if vals.size else 1.0
+    im = axes[2].imshow(err, cmap=plt.get_cmap("inferno").with_extremes(bad="black"), vmin=0,
+                        vmax=top if top > 0 else 1.0, interpolation="nearest")
+    summary = f"mean {vals.mean():.3f} m over {vals.size} px" if vals.size else "no evaluated pixel"
+    axes[2].set_title(f"|error| [m], GT < {max_depth_m:g} m\n{summary}", fontsize=8)
+    fig.colorbar(im, ax=axes[2], fraction=0.046, pad=0.02)
+    for ax in axes:
+        ax.set_xticks([])
+        ax.set_yticks([])
     if title:
         fig.suptitle(title, fontsize=9)
     fig.tight_layout()

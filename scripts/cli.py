@@ -15,7 +15,8 @@ entry. Errors from bad input print one line ``cmax: error: ...`` and exit with s
 ``linear_velocity`` and ``relative_inverse_depth`` (monocular, |v| = 1) or metric ``inverse_depth``
 (stereo, from the right camera of the same MVSEC file), which ``cmax evaluate`` scores;
 ``--flicker-filter [--flicker-hz HZ]`` drops flickering pixels' events first (:mod:`cmax.flicker`);
-``--rigid-init flow|sweep`` picks the start of the 6-DoF solve (:class:`cmax.egomotion.EgomotionConfig`).
+``--rigid-init flow|sweep`` picks the start of the 6-DoF solve (:class:`cmax.egomotion.EgomotionConfig`);
+``--stereo-depth matching|scale`` how stereo-egomotion makes depth and speed metric (:mod:`cmax.stereo`).
 
 ``cmax evaluate --data D --gt G --pred RESULT.h5 --dt 1|4 [--protocol evflownet|standard] --out DIR``
 scores a result file against MVSEC ground truth (:func:`eval.evaluate.evaluate_flow`): writes
@@ -50,6 +51,7 @@ from cmax.events import EventsError, load_npz
 from cmax.mvsec import MvsecData, MvsecFormatError
 from cmax.patch_flow import PatchFlowConfig, solve_patch_flow
 from cmax.result_file import ResultFileError, read_result, summarize
+from cmax.stereo import DEPTH_METHODS
 from eval.evaluate import EvaluationError, evaluate_flow
 from eval.protocols import PROTOCOLS
 from eval.tables import FLOW_SEQUENCES, TableError, flow_table, load_results, tables_from_dirs, write_text_atomic
@@ -108,6 +110,10 @@ def _add_solve(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rigid-init", choices=RIGID_INITS, default=None,
                    help="start of the 6-DoF solve (egomotion methods): flow (default: a rigid fit to the "
                         "window's patch flow) or sweep (the rotation solve, then a plane sweep)")
+    p.add_argument("--stereo-depth", choices=DEPTH_METHODS, default="matching",
+                   help="stereo-egomotion: matching (default: dense disparity by matching the left and right "
+                        "motion-compensated event images) or scale (one speed, then a per-patch factor, on the "
+                        "monocular depth)")
 
 
 #: ``cmax solve --method`` choices.
@@ -153,7 +159,8 @@ def _egomotion_solver(args, source):
                                "camera's events come from the same file)")
             right_cam = PinholeCamera.from_calibration(stereo.right)
             right = MvsecData(source.path, "right", tuple(source.sensor_size))
-            solver = StereoEgomotionSolver(cam, right_cam, right, config)
+            solver = StereoEgomotionSolver(cam, right_cam, right, config, depth_method=args.stereo_depth)
+            attrs["stereo"] = solver.settings()
             attrs["linear_velocity_unit"] = "m/s"
             attrs["inverse_depth_unit"] = "1/m"
             attrs["baseline_m"] = right_cam.baseline_m
@@ -189,6 +196,8 @@ def _check_solve_args(args) -> None:
         raise CliError("--calib applies to the egomotion methods (--method rotation|egomotion|stereo-egomotion)")
     if args.rigid_init is not None and args.method not in ("egomotion", "stereo-egomotion"):
         raise CliError("--rigid-init applies to --method egomotion|stereo-egomotion")
+    if args.stereo_depth != "matching" and args.method != "stereo-egomotion":
+        raise CliError("--stereo-depth applies to --method stereo-egomotion")
     if args.flicker_hz is not None and not (math.isfinite(args.flicker_hz) and args.flicker_hz > 0):
         raise CliError(f"--flicker-hz must be a positive frequency, got {args.flicker_hz}")
     if args.flicker_hz is not None and not args.flicker_filter:

@@ -17,6 +17,7 @@ __all__ = [
     "iwe_gradient_magnitude_loss",
     "iwe_variance_loss",
     "kb",
+    "ncc_cost_volume",
     "soft_census",
     "splat",
     "synthetic_constant_flow",
@@ -219,3 +220,28 @@ def synthetic_constant_flow(seed: int, u: float, v: float, shape=(32, 32), point
     y = (py[:, None] + tau * v).ravel()
     pol = np.repeat(ppol, per_point)
     return x, y, tau.ravel(), pol
+
+
+def ncc_cost_volume(left, right, max_disparity: int, radius: int) -> np.ndarray:
+    """NCC of left(x) with right(x - d) over the (2 radius + 1)-square window around each pixel, clipped
+    to the image (right = 0 where x - d < 0): per channel, covariance and variances around the window
+    means, summed over the channels; -1 where either variance is (numerically) zero."""
+    a = np.asarray(left, dtype=np.float64)
+    b = np.asarray(right, dtype=np.float64)
+    c_n, h, w = a.shape
+    out = np.full((max_disparity + 1, h, w), -1.0)
+    for d in range(max_disparity + 1):
+        shifted = np.zeros_like(b)
+        shifted[:, :, d:] = b[:, :, : w - d]
+        for i in range(h):
+            for j in range(w):
+                ys = slice(max(i - radius, 0), min(i + radius + 1, h))
+                xs = slice(max(j - radius, 0), min(j + radius + 1, w))
+                wa = a[:, ys, xs].reshape(c_n, -1)
+                wb = shifted[:, ys, xs].reshape(c_n, -1)
+                da = wa - wa.mean(axis=1, keepdims=True)
+                db = wb - wb.mean(axis=1, keepdims=True)
+                va, vb = (da * da).sum(), (db * db).sum()
+                if va > 1e-9 * wa.shape[1] and vb > 1e-9 * wa.shape[1]:
+                    out[d, i, j] = (da * db).sum() / np.sqrt(va * vb)
+    return out

@@ -127,7 +127,8 @@ def test_rigid_motion_direction_and_depth_order(init):
     assert np.median(d[box]) > 1.1 * np.median(d[~box])
 
 
-def test_stereo_makes_speed_and_depth_metric():
+@pytest.mark.parametrize("method", ["matching", "scale"])
+def test_stereo_makes_speed_and_depth_metric(method):
     right_cam = PinholeCamera(CAM.fx, CAM.fy, CAM.cx, CAM.cy, SHAPE, baseline_m=1.0)
     w_true = np.array([0.005, 0.01, -0.01])
     v_true = np.array([0.6, 0.0, 0.8])  # m/s, window 1 s
@@ -137,11 +138,14 @@ def test_stereo_makes_speed_and_depth_metric():
     left = _field_window(flow, seed=4)
     right = _field_window(flow, seed=4, shift_x=CAM.fx * 1.0 * rho)  # disparity fx b rho: 6 and 24 px
     # the median of three dither seeds (see test_rigid_motion_direction_and_depth_order): the speed
-    # follows the monocular direction's error (20-27 deg here). Measured over seeds 0-4: speed 0.82 /
-    # 1.56 / 0.97 / 1.25 / 0.63 m/s, box 0.126-0.169 1/m, wall 0.0308-0.0313 1/m
+    # follows the monocular direction's error (20-27 deg here). Measured over seeds 0-4 (2026-12-13):
+    # matching: speed 1.16-1.36 m/s, box 0.1237-0.1251 1/m, wall 0.0300-0.0301 1/m (99 % of the event
+    # pixels matched); scale: speed 1.15-1.36 m/s, box 0.136-0.145 1/m, wall 0.0305-0.0314 1/m
+    box_tol, wall_tol = {"matching": (0.06, 0.02), "scale": (0.25, 0.15)}[method]
     speeds, boxes, walls = [], [], []
     for seed in (0, 1, 2):
-        solver = StereoEgomotionSolver(CAM, right_cam, right, config=EgomotionConfig(dither_seed=seed))
+        solver = StereoEgomotionSolver(CAM, right_cam, right, config=EgomotionConfig(dither_seed=seed),
+                                       depth_method=method)
         r = solver.solve(left, 0.0, 1.0)
         assert r.status == "ok" and r.metric
         extras = r.extra_arrays()
@@ -149,9 +153,9 @@ def test_stereo_makes_speed_and_depth_metric():
         speeds.append(np.linalg.norm(r.linear_velocity))
         boxes.append(np.median(r.inverse_depth[70:110, 90:150]))
         walls.append(np.median(r.inverse_depth[:, :30]))
-    assert np.median(speeds) == pytest.approx(1.0, rel=0.5)  # measured 0.97
-    assert np.median(boxes) == pytest.approx(0.12, rel=0.25)  # measured 0.148
-    assert np.median(walls) == pytest.approx(0.03, rel=0.15)  # measured 0.0310
+    assert np.median(speeds) == pytest.approx(1.0, rel=0.5)
+    assert np.median(boxes) == pytest.approx(0.12, rel=box_tol)
+    assert np.median(walls) == pytest.approx(0.03, rel=wall_tol)
     # a right window without events: the monocular answer, flagged
     empty = right.slice_index(0, 0)
     assert solver.solve(left, 0.0, 1.0, right_events=empty).status == "no_right_events"
@@ -159,6 +163,15 @@ def test_stereo_makes_speed_and_depth_metric():
         StereoEgomotionSolver(CAM, CAM, right)
     with pytest.raises(CameraError, match="differ in size"):
         StereoEgomotionSolver(CAM, PinholeCamera(200.0, 200.0, 10.0, 10.0, (20, 20), baseline_m=0.1))
+    if method == "matching":
+        # a right window of another texture: no convincing match (measured: 43 % "matched" at median 0.58)
+        other = _field_window(flow, seed=9, shift_x=CAM.fx * 1.0 * rho)
+        r = StereoEgomotionSolver(CAM, right_cam, other).solve(left, 0.0, 1.0)
+        assert r.status == "stereo_ambiguous" and not r.metric and r.extras["stereo_ncc"] < 0.7
+    with pytest.raises(ValueError, match="unknown depth_method"):
+        StereoEgomotionSolver(CAM, right_cam, right, depth_method="sgm")
+    with pytest.raises(ValueError, match="max_disparity_px"):
+        StereoEgomotionSolver(CAM, right_cam, right, max_disparity_px=SHAPE[1])
 
 
 def test_no_motion_is_flagged_not_diverged():

@@ -422,6 +422,12 @@ def test_depth_hook(seq, tmp_path):
     m2 = run(seq, inv, tmp_path / "out2")
     assert m2["depth"]["10"] == pytest.approx(1.0)
     assert load_results([tmp_path / "out2"]).depth[0].results["seq"][10] == pytest.approx(1.0)
+    # figures: the depth maps of the example windows beside their flow figures
+    m3 = run(seq, inv, tmp_path / "out3", figures=2)
+    depth_figs = [f for f in m3["figures"] if f.startswith("figures/depth_")]
+    assert depth_figs == ["figures/depth_00000.png", "figures/depth_00015.png"]
+    for rel in depth_figs:
+        assert (tmp_path / "out3" / rel).read_bytes()[:8] == PNG
 
 
 def test_sequence_names():

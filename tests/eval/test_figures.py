@@ -17,6 +17,7 @@ from eval.figures import (  # noqa: E402
     FigureError,
     add_color_wheel_inset,
     flow_panel,
+    save_depth_figure,
     save_flow_figure,
     save_trajectory_figure,
     save_window_figure,
@@ -112,6 +113,35 @@ def test_flow_figure_and_trajectory(tmp_path):
     gt_xyz = np.stack([s, np.sin(s), 0.1 * s], 1)
     check_png(save_trajectory_figure(tmp_path / "t.png", gt_xyz, gt_xyz + 0.01, t_s=100 + s))
     check_png(save_trajectory_figure(tmp_path / "t2.png", gt_xyz, gt_xyz))
+
+
+def test_depth_figure_error_panel(tmp_path, monkeypatch):
+    rng = np.random.default_rng(2)
+    gt = rng.uniform(1.0, 40.0, (H, W))
+    gt[0, :5] = np.nan  # no GT there
+    pred = gt + rng.normal(0, 0.5, (H, W))
+    events = rng.random((H, W)) < 0.5
+    captured = {}
+    import eval.figures as figmod
+
+    real = figmod.save_figure_png
+
+    def spy(fig, path, dpi=110):
+        captured["err"] = np.ma.filled(fig.axes[2].images[0].get_array().astype(float), np.nan)
+        captured["title"] = fig.axes[2].get_title()
+        return real(fig, path, dpi)
+
+    monkeypatch.setattr(figmod, "save_figure_png", spy)
+    check_png(save_depth_figure(tmp_path / "d.png", gt, pred, events, max_depth_m=30.0, title="t"))
+    with np.errstate(invalid="ignore"):
+        shown = events & np.isfinite(gt) & (gt < 30.0)
+    np.testing.assert_allclose(captured["err"][shown], np.abs(gt - pred)[shown])
+    assert np.all(np.isnan(captured["err"][~shown]))
+    assert f"{np.abs(gt - pred)[shown].mean():.3f}" in captured["title"]
+    with pytest.raises(FigureError, match="one shape"):
+        save_depth_figure(tmp_path / "x.png", gt, pred[:-1], events)
+    with pytest.raises(FigureError, match="max_depth_m"):
+        save_depth_figure(tmp_path / "x.png", gt, pred, events, max_depth_m=0.0)
 
 
 def test_bad_shapes(tmp_path):

@@ -67,6 +67,18 @@ def test_egomotion_and_stereo_write_velocities_and_depth(sim, tmp_path, capsys):
     res = read_result(pred, load_flow=False)
     assert res.attrs["linear_velocity_unit"] == "m/s" and res.attrs["flicker_filter"] == "detected"
     assert res.extras["inverse_depth"].shape[1:] == (130, 173)
+    assert res.attrs["stereo"]["depth_method"] == "matching" and res.attrs["stereo"]["match_radius"] == 11
+    # the previous method, by name; the matched depth differs from it
+    old = tmp_path / "stereo_scale.h5"
+    rc, _, err = cli(capsys, "solve", sim["data"], "--out", old, "--method", "stereo-egomotion", "--calib",
+                     sim["calib_dir"], "--no-progress", "--frame-step", 6, "--flicker-filter",
+                     "--stereo-depth", "scale")
+    assert rc == 0, err
+    res_old = read_result(old, load_flow=False)
+    assert res_old.attrs["stereo"]["depth_method"] == "scale"
+    both = (np.array(res.status) == "ok") & (np.array(res_old.status) == "ok")
+    assert both.any()
+    assert not np.allclose(res.extras["inverse_depth"][both], res_old.extras["inverse_depth"][both])
 
 
 def test_bad_input(sim, tmp_path, capsys):
@@ -88,4 +100,7 @@ def test_bad_input(sim, tmp_path, capsys):
     rc, _, err = cli(capsys, "solve", sim["data"], "--out", out, "--method", "rotation", "--calib",
                      sim["calib_dir"], "--rigid-init", "sweep", "--no-progress")
     assert rc == 2 and "--rigid-init applies to --method egomotion" in err
+    rc, _, err = cli(capsys, "solve", sim["data"], "--out", out, "--method", "egomotion", "--calib",
+                     sim["calib_dir"], "--stereo-depth", "scale", "--no-progress")
+    assert rc == 2 and "--stereo-depth applies to --method stereo-egomotion" in err
     assert not out.exists()

@@ -1,0 +1,111 @@
+"""Metric depth of ``cmax solve --method stereo-egomotion``, each ``--stereo-depth`` method, on simulated stereo.
+
+Usage::
+
+    python benchmarks/stereo_depth.py [--out DIR] [--duration 2] [--seed 1]
+                                      [--cases indoor_flying:4 indoor_flying:1 outdoor_driving:1]
+
+For each case ``SCENE:DT`` it simulates ``SCENE`` (``cmax simulate``, both cameras, full DAVIS 346
+resolution; reused when ``DIR`` already holds it), solves its windows of ``DT`` frames
+(``--frame-step 4``: 16 windows in 2 s) with ``cmax solve --method stereo-egomotion --stereo-depth M``
+for both methods, scores them with ``cmax evaluate --all-windows``, and prints the depth error at 10 m
+over the windows the solve reports ``ok`` (the monocular solve calls slow windows ``no_motion``).
+Beside it: the mean GT depth of the pixels it is measured on (event pixels with GT depth under 10 m,
+the depth frames ``cmax evaluate`` uses, of the windows the matching solve scored), the issue's bar
+(10 % of that mean), ARPE, and the solver's seconds per window (wall time, for scale only: an accuracy
+tool, not a speed benchmark).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from cmax.mvsec import MvsecData
+from cmax.result_file import read_result
+from cmax.stereo import DEPTH_METHODS
+from eval.metrics import event_count_image
+from eval.mvsec_gt import MvsecGT
+from eval.simulator import simulate
+from scripts.cli import main as cli
+
+__all__ = ["main", "mean_gt_depth"]
+
+
+def mean_gt_depth(data: str, gt: str, dt: int, step: int, windows, cap_m: float = 10.0) -> float:
+    """Mean over the windows ``windows`` (indices into the ``dt`` / ``step`` frame windows) of the mean GT
+    depth at the event pixels with GT in (0, cap_m) (the depth frame nearest each window's start, as
+    ``cmax evaluate``)."""
+    src = MvsecData(data, "left")
+    g = MvsecGT(gt)
+    dts = g.depth_ts
+    values = []
+    frames = src.frame_windows(dt, step)
+    for k in windows:
+        t0, _, e0, e1 = frames[k]
+        ev = src.events(e0, e1)
+        mask = event_count_image(ev.x, ev.y, src.sensor_size) > 0
+        depth = g.depth(int(np.argmin(np.abs(dts - t0))))
+        with np.errstate(invalid="ignore"):
+            keep = mask & np.isfinite(depth) & (depth > 0) & (depth < cap_m)
+        values.append(depth[keep].mean())
+    return float(np.mean(values))
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--out", default="stereo_depth_runs", help="folder for the simulations and results")
+    p.add_argument("--duration", type=float, default=2.0)
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--cases", nargs="+", default=["indoor_flying:4", "indoor_flying:1", "outdoor_driving:1"])
+    args = p.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    cols = ([f"{m}: depth error at 10 m" for m in DEPTH_METHODS] + [f"{m}: ARPE" for m in DEPTH_METHODS]
+            + [f"{m}: s/window" for m in DEPTH_METHODS])
+    print("| case | mean GT depth < 10 m | 10 % bar | " + " | ".join(cols) + " |")
+    print("|" + "---|" * (3 + 3 * len(DEPTH_METHODS)))
+    for case in args.cases:
+        scene, dt = case.split(":")
+        dt = int(dt)
+        name = f"sim_{scene}_s{args.seed}"
+        if not (out / f"{name}_data.hdf5").exists():
+            simulate(scene, out, duration_s=args.duration, seed=args.seed, progress=False)
+        data, gt, calib = (str(out / f"{name}_{k}") for k in ("data.hdf5", "gt.hdf5", "calib"))
+        errors, arpes, secs, frames = [], [], [], []
+        for method in DEPTH_METHODS:
+            pred = out / f"{name}_dt{dt}_{method}.h5"
+            t = time.perf_counter()
+            with contextlib.redirect_stdout(io.StringIO()):
+                rc = cli(["solve", data, "--out", str(pred), "--method", "stereo-egomotion", "--calib", calib,
+                          "--dt", str(dt), "--frame-step", "4", "--stereo-depth", method, "--no-progress",
+                          "--overwrite"])
+                if rc != 0:
+                    raise SystemExit(f"cmax solve failed on {case} ({method})")
+                n = len(MvsecData(data, "left").frame_windows(dt, 4))
+                secs.append((time.perf_counter() - t) / max(1, n))
+                rc = cli(["evaluate", "--data", data, "--gt", gt, "--pred", str(pred), "--dt", str(dt), "--out",
+                          str(pred.with_suffix("")) + "_eval", "--no-progress", "--all-windows", "--figures", "0"])
+                if rc != 0:
+                    raise SystemExit(f"cmax evaluate failed on {case} ({method})")
+            m = json.loads((Path(str(pred.with_suffix("")) + "_eval") / "metrics.json").read_text())
+            errors.append(m.get("depth", {}).get("10", float("nan")))
+            frames.append(m.get("depth_details", {}).get("per_threshold", {}).get("10", {}).get("n_frames", 0))
+            arpes.append(m.get("egomotion", {}).get("arpe_deg", float("nan")))
+        # over the windows the matching solve scored (status ok)
+        ok = np.flatnonzero(np.array(read_result(out / f"{name}_dt{dt}_matching.h5", load_flow=False).status) == "ok")
+        mean = mean_gt_depth(data, gt, dt, 4, ok) if ok.size else float("nan")
+        cells = ([f"{e:.3f} m ({n} windows)" for e, n in zip(errors, frames, strict=True)]
+                 + [f"{a:.1f} deg" for a in arpes] + [f"{s:.2f}" for s in secs])
+        print(f"| {scene} dt = {dt} | {mean:.2f} m | {0.1 * mean:.2f} m | " + " | ".join(cells) + " |", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

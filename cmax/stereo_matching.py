@@ -1,0 +1,163 @@
+"""Dense disparity of a rectified pair of event images by windowed normalised cross-correlation.
+
+The stereo egomotion solver (:mod:`cmax.stereo`) matches the left and right cameras' images of
+motion-compensated events (sharp, because every event is warped to one time by the window's flow):
+a left pixel ``x`` with disparity ``d`` is seen by the right camera at ``x - d`` (the same row).
+
+For each integer disparity ``d = 0 .. max_disparity`` the cost is the normalised cross-correlation
+
+    NCC_d(q) = sum_c cov_c / sqrt(sum_c var(a_c) * sum_c var(b_c, shifted by d)),
+
+over the ``(2 radius + 1)``-square window around ``q`` (clipped to the image; the right image is 0
+where ``x - d`` leaves it), the covariances and variances taken per channel (polarity) around that
+channel's window mean and summed over the channels. Windows that straddle a depth edge mix two
+disparities; the *shiftable window* (``shift_window`` > 1) gives each pixel the best correlation of
+any window within ``shift_window // 2`` pixels of it (a maximum filter of each cost slice), so that a
+pixel next to an edge can take a window lying on its own side (Bobick and Intille, IJCV 1999, the
+idea only). The best integer disparity is refined by a parabola through its two neighbours' costs.
+
+A pixel is *matched* where the best correlation is at least ``min_ncc`` and the best disparity is not
+at either end of the range (a peak at the end is not a peak). Measured on the simulator's stereo
+sequences (``benchmarks/stereo_depth.py``): see :class:`cmax.stereo.StereoEgomotionSolver`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+from scipy.ndimage import distance_transform_edt, maximum_filter
+
+from . import _numba_setup  # noqa: F401  (threading layer before any kernel compiles)
+
+__all__ = ["fill_nearest", "match_disparity", "ncc_cost_volume"]
+
+
+@njit(cache=True)
+def _integral(img, out):
+    """Summed-area table of (H, W) ``img`` into (H + 1, W + 1) ``out`` (zero first row and column)."""
+    h, w = img.shape
+    for i in range(h):
+        acc = 0.0
+        for j in range(w):
+            acc += img[i, j]
+            out[i + 1, j + 1] = out[i, j + 1] + acc
+
+
+@njit(cache=True, inline="always")
+def _box(s, y0, y1, x0, x1):
+    return s[y1, x1] - s[y0, x1] - s[y1, x0] + s[y0, x0]
+
+
+@njit(cache=True)
+def _cost_kernel(a, b, max_d, r, out):
+    c_n, h, w = a.shape
+    sa = np.zeros((c_n, h + 1, w + 1))
+    saa = np.zeros((c_n, h + 1, w + 1))
+    for c in range(c_n):
+        _integral(a[c], sa[c])
+        _integral(a[c] * a[c], saa[c])
+    sb = np.zeros((c_n, h + 1, w + 1))
+    sbb = np.zeros((c_n, h + 1, w + 1))
+    sab = np.zeros((c_n, h + 1, w + 1))
+    bs = np.zeros((h, w))
+    prod = np.zeros((h, w))
+    sq = np.zeros((h, w))
+    for d in range(max_d + 1):
+        for c in range(c_n):
+            for i in range(h):
+                for j in range(w):
+                    v = b[c, i, j - d] if j >= d else 0.0
+                    bs[i, j] = v
+                    sq[i, j] = v * v
+                    prod[i, j] = a[c, i, j] * v
+            _integral(bs, sb[c])
+            _integral(sq, sbb[c])
+            _integral(prod, sab[c])
+        for i in range(h):
+            y0 = max(i - r, 0)
+            y1 = min(i + r + 1, h)
+            for j in range(w):
+                x0 = max(j - r, 0)
+                x1 = min(j + r + 1, w)
+                n = float((y1 - y0) * (x1 - x0))
+                cov = 0.0
+                va = 0.0
+                vb = 0.0
+                for c in range(c_n):
+                    ma = _box(sa[c], y0, y1, x0, x1)
+                    mb = _box(sb[c], y0, y1, x0, x1)
+                    cov += _box(sab[c], y0, y1, x0, x1) - ma * mb / n
+                    va += _box(saa[c], y0, y1, x0, x1) - ma * ma / n
+                    vb += _box(sbb[c], y0, y1, x0, x1) - mb * mb / n
+                den = va * vb
+                # rounding can leave a tiny variance of a constant window: no texture, no match
+                out[d, i, j] = cov / np.sqrt(den) if (va > 1e-9 * n and vb > 1e-9 * n and den > 0.0) else -1.0
+
+
+def _images(a, b) -> tuple[np.ndarray, np.ndarray]:
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    if a.ndim == 2:
+        a = a[None]
+    if b.ndim == 2:
+        b = b[None]
+    if a.ndim != 3 or a.shape != b.shape:
+        raise ValueError(f"left and right images must be (H, W) or (C, H, W) of one shape, got {a.shape} and "
+                         f"{b.shape}")
+    if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
+        raise ValueError("left or right image holds NaN/inf")
+    return np.ascontiguousarray(a), np.ascontiguousarray(b)
+
+
+def ncc_cost_volume(left, right, max_disparity: int, radius: int) -> np.ndarray:
+    """(max_disparity + 1, H, W) windowed NCC of ``left(x)`` with ``right(x - d)`` (see the module
+    docstring); -1 where either window has no variance. ``left``, ``right``: (H, W) or (C, H, W)."""
+    a, b = _images(left, right)
+    max_disparity, radius = int(max_disparity), int(radius)
+    if max_disparity < 2 or max_disparity >= a.shape[2]:
+        raise ValueError(f"max_disparity must be in [2, image width), got {max_disparity}")
+    if radius < 1:
+        raise ValueError(f"radius must be >= 1, got {radius}")
+    out = np.empty((max_disparity + 1,) + a.shape[1:])
+    _cost_kernel(a, b, max_disparity, radius, out)
+    return out
+
+
+def match_disparity(left, right, max_disparity: int = 48, radius: int = 11, shift_window: int = 11,
+                    min_ncc: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """Disparity (H, W) float64 (px, NaN where not matched) and the best correlation (H, W).
+
+    ``left``, ``right``: images (H, W) or (C, H, W) of a rectified pair; the left pixel ``x`` is matched
+    with the right pixel ``x - d``, ``0 < d < max_disparity``. See the module docstring for the cost,
+    ``shift_window`` (1: off) and the matching test.
+    """
+    if int(shift_window) < 1:
+        raise ValueError(f"shift_window must be >= 1, got {shift_window}")
+    cost = ncc_cost_volume(left, right, max_disparity, radius)
+    if shift_window > 1:
+        cost = maximum_filter(cost, size=(1, int(shift_window), int(shift_window)), mode="nearest")
+    nd = cost.shape[0]
+    j = np.argmax(cost, axis=0)
+    peak = np.take_along_axis(cost, j[None], 0)[0]
+    lo = np.take_along_axis(cost, np.clip(j - 1, 0, nd - 1)[None], 0)[0]
+    hi = np.take_along_axis(cost, np.clip(j + 1, 0, nd - 1)[None], 0)[0]
+    inner = (j > 0) & (j < nd - 1)
+    curv = lo - 2.0 * peak + hi
+    with np.errstate(divide="ignore", invalid="ignore"):
+        offset = np.where(inner & (curv < 0), 0.5 * (lo - hi) / np.where(curv < 0, curv, -1.0), 0.0)
+    disparity = j + np.clip(offset, -0.5, 0.5)
+    matched = inner & (peak >= float(min_ncc))
+    return np.where(matched, disparity, np.nan), peak
+
+
+def fill_nearest(values: np.ndarray) -> np.ndarray:
+    """``values`` (H, W) with every NaN replaced by the nearest finite value (Euclidean distance; ties
+    by scipy's distance transform). Raises ValueError when no value is finite."""
+    values = np.asarray(values, dtype=np.float64)
+    known = np.isfinite(values)
+    if not known.any():
+        raise ValueError("no finite value to fill from")
+    if known.all():
+        return values.copy()
+    iy, ix = distance_transform_edt(~known, return_distances=False, return_indices=True)
+    return values[iy, ix]

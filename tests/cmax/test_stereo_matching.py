@@ -1,0 +1,89 @@
+"""Dense disparity by windowed NCC (cmax.stereo_matching) against the naive reference and known shifts."""
+
+import numpy as np
+import pytest
+from scipy.ndimage import gaussian_filter
+
+from cmax.loss_kernels import splat
+from cmax.stereo_matching import fill_nearest, match_disparity, ncc_cost_volume
+from tests import naive
+
+
+def test_cost_volume_matches_naive():
+    rng = np.random.default_rng(0)
+    a = rng.random((2, 11, 17))
+    b = rng.random((2, 11, 17))
+    b[:, :, :4] = 0.0  # a textureless block: no variance there for small shifts
+    a[1, 5:, :] = 0.0
+    np.testing.assert_allclose(ncc_cost_volume(a, b, 6, 2), naive.ncc_cost_volume(a, b, 6, 2), atol=1e-9)
+    # a single-channel (H, W) pair is one channel
+    np.testing.assert_allclose(ncc_cost_volume(a[0], b[0], 3, 1), naive.ncc_cost_volume(a[:1], b[:1], 3, 1),
+                               atol=1e-9)
+
+
+def _dots(shape, disparity, seed=0, n=3000):
+    """Blurred (2, H, W) images of random dots: left at (x, y), right at (x - d(x, y), y)."""
+    rng = np.random.default_rng(seed)
+    h, w = shape
+    x = rng.uniform(0, w - 1, n)
+    y = rng.uniform(0, h - 1, n)
+    p = rng.integers(0, 2, n)
+    d = disparity(x, y)
+    left = gaussian_filter(splat(x, y, shape, p, num_channels=2), (0, 1, 1))
+    right = gaussian_filter(splat(x - d, y, shape, p, num_channels=2), (0, 1, 1))
+    return left, right
+
+
+def test_match_recovers_subpixel_disparity_of_two_planes():
+    shape = (90, 140)
+    # a near box (9.35 px) over a far wall (3.6 px)
+    box = lambda x, y: (abs(x - 75) < 30) & (abs(y - 45) < 25)  # noqa: E731
+    left, right = _dots(shape, lambda x, y: np.where(box(x, y), 9.35, 3.6))
+    d, peak = match_disparity(left, right, max_disparity=20, radius=5, shift_window=5)
+    yy, xx = np.mgrid[0 : shape[0], 0 : shape[1]].astype(np.float64)
+    inner_box = (abs(xx - 75) < 22) & (abs(yy - 45) < 17)
+    inner_wall = ~((abs(xx - 75) < 40) & (abs(yy - 45) < 35)) & (xx > 25)
+    assert np.isfinite(d[inner_box]).mean() > 0.95 and np.isfinite(d[inner_wall]).mean() > 0.9
+    assert np.nanmedian(np.abs(d[inner_box] - 9.35)) < 0.1
+    assert np.nanmedian(np.abs(d[inner_wall] - 3.6)) < 0.1
+    assert peak.shape == shape and np.nanmax(peak) <= 1.0 + 1e-9
+
+
+def test_shiftable_window_sharpens_a_depth_edge():
+    shape = (60, 160)
+    true = lambda x, y: np.where(x < 80, 12.0, 4.0)  # noqa: E731
+    left, right = _dots(shape, true, seed=3, n=4000)
+    yy, xx = np.mgrid[0 : shape[0], 0 : shape[1]].astype(np.float64)
+    near_edge = (abs(xx - 80) <= 8) & (xx > 30)
+    errs = []
+    for shift_window in (1, 9):
+        d, _ = match_disparity(left, right, max_disparity=24, radius=6, shift_window=shift_window)
+        err = np.abs(d - true(xx, yy))[near_edge]
+        errs.append(np.nanmean(np.where(np.isfinite(err), err, 8.0)))  # unmatched counts as a miss
+    assert errs[1] < 0.6 * errs[0]  # measured 1.02 -> 0.42 px
+
+
+def test_textureless_and_bad_input():
+    flat = np.zeros((2, 20, 30))
+    d, peak = match_disparity(flat, flat, max_disparity=5, radius=2)
+    assert np.all(np.isnan(d)) and np.all(peak == -1.0)
+    with pytest.raises(ValueError, match="one shape"):
+        match_disparity(np.zeros((20, 30)), np.zeros((20, 31)))
+    with pytest.raises(ValueError, match="NaN"):
+        match_disparity(np.full((20, 30), np.nan), np.zeros((20, 30)), max_disparity=5)
+    with pytest.raises(ValueError, match="max_disparity"):
+        ncc_cost_volume(flat, flat, 30, 2)
+    with pytest.raises(ValueError, match="radius"):
+        ncc_cost_volume(flat, flat, 5, 0)
+    with pytest.raises(ValueError, match="shift_window"):
+        match_disparity(flat, flat, max_disparity=5, shift_window=0)
+
+
+def test_fill_nearest():
+    v = np.full((3, 5), np.nan)
+    v[0, 0] = 1.0
+    v[2, 4] = 5.0
+    f = fill_nearest(v)
+    assert f[0, 1] == 1.0 and f[2, 3] == 5.0 and f[0, 0] == 1.0 and np.all(np.isfinite(f))
+    with pytest.raises(ValueError, match="no finite"):
+        fill_nearest(np.full((2, 2), np.nan))
