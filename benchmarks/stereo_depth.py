@@ -12,7 +12,7 @@ for both methods, scores them with ``cmax evaluate --all-windows``, and prints t
 over the windows the solve reports ``ok`` (the monocular solve calls slow windows ``no_motion``).
 Beside it: the mean GT depth of the pixels it is measured on (event pixels with GT depth under 10 m,
 the depth frames ``cmax evaluate`` uses, of the windows the matching solve scored), the issue's bar
-(10 % of that mean), ARPE, and the solver's seconds per window (wall time, for scale only: an accuracy
+(10 % of that mean), ARPE and ARRE, and the solver's seconds per window (wall time, for scale only: an accuracy
 tool, not a speed benchmark).
 """
 
@@ -67,7 +67,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    cols = ([f"{m}: depth error at 10 m" for m in DEPTH_METHODS] + [f"{m}: ARPE" for m in DEPTH_METHODS]
+    cols = ([f"{m}: depth error at 10 m" for m in DEPTH_METHODS] + [f"{m}: ARPE / ARRE" for m in DEPTH_METHODS]
             + [f"{m}: s/window" for m in DEPTH_METHODS])
     print("| case | mean GT depth < 10 m | 10 % bar | " + " | ".join(cols) + " |")
     print("|" + "---|" * (3 + 3 * len(DEPTH_METHODS)))
@@ -78,7 +78,7 @@ def main(argv=None) -> int:
         if not (out / f"{name}_data.hdf5").exists():
             simulate(scene, out, duration_s=args.duration, seed=args.seed, progress=False)
         data, gt, calib = (str(out / f"{name}_{k}") for k in ("data.hdf5", "gt.hdf5", "calib"))
-        errors, arpes, secs, frames = [], [], [], []
+        errors, arpes, arres, secs, frames = [], [], [], [], []
         for method in DEPTH_METHODS:
             pred = out / f"{name}_dt{dt}_{method}.h5"
             t = time.perf_counter()
@@ -98,11 +98,13 @@ def main(argv=None) -> int:
             errors.append(m.get("depth", {}).get("10", float("nan")))
             frames.append(m.get("depth_details", {}).get("per_threshold", {}).get("10", {}).get("n_frames", 0))
             arpes.append(m.get("egomotion", {}).get("arpe_deg", float("nan")))
+            arres.append(m.get("egomotion", {}).get("arre_rad", float("nan")))
         # over the windows the matching solve scored (status ok)
         ok = np.flatnonzero(np.array(read_result(out / f"{name}_dt{dt}_matching.h5", load_flow=False).status) == "ok")
         mean = mean_gt_depth(data, gt, dt, 4, ok) if ok.size else float("nan")
         cells = ([f"{e:.3f} m ({n} windows)" for e, n in zip(errors, frames, strict=True)]
-                 + [f"{a:.1f} deg" for a in arpes] + [f"{s:.2f}" for s in secs])
+                 + [f"{a:.1f} deg / {r:.4f} rad" for a, r in zip(arpes, arres, strict=True)]
+                 + [f"{s:.2f}" for s in secs])
         print(f"| {scene} dt = {dt} | {mean:.2f} m | {0.1 * mean:.2f} m | " + " | ".join(cells) + " |", flush=True)
     return 0
 

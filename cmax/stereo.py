@@ -12,10 +12,14 @@ the small ``w x b`` and disparity terms of the right flow are neglected), splatt
 (:func:`cmax.loss_kernels.splat`) and blurred by ``blur_px``; the two sharp images are matched
 (:func:`cmax.stereo_matching.match_disparity`: windowed NCC, shiftable windows, sub-pixel parabola).
 Matched pixels give ``rho = d / (fx b)``; the others take the nearest matched pixel's disparity.
-The speed is the median over the matched event pixels of ``rho_1 / rho`` (``v = speed v_1``); the
-depth does not depend on the monocular depth at all (whose shape follows the monocular direction's
-error). Flagged ``stereo_ambiguous`` when fewer than ``min_matched_fraction`` of the left event
-pixels are matched or their median correlation is below ``min_median_ncc``.
+The depth does not depend on the monocular depth at all (whose shape follows the monocular
+direction's error). With the depth known, the rigid flow ``Bu w + rho Au v`` is linear in ``(w, v)``:
+starting from the monocular ``w`` and ``v = speed v_1`` (speed: the median over the matched event
+pixels of ``rho_1 / rho``), L-BFGS-B on the timestamp loss refines the six parameters
+(``refine_motion``), which makes ``v`` metric and corrects the monocular direction; the dense flow is
+then the rigid flow of the refined motion and the matched depth. Flagged ``stereo_ambiguous`` when
+fewer than ``min_matched_fraction`` of the left event pixels are matched or their median correlation
+is below ``min_median_ncc``.
 
 ``"scale"`` (before 2026-12-13): ``k`` (m/s) is found by maximising the normalised
 cross-correlation of the two motion-compensated images at the middle of the window, the left one
@@ -27,10 +31,14 @@ event-weighted median over the refined patches of ``k / factor``. Flagged ``ster
 the correlation peak is at the edge of the speed grid or not above the zero-disparity correlation.
 
 Measured on the simulator's stereo sequences (``python benchmarks/stereo_depth.py``, 2 s of
-``indoor_flying`` and ``outdoor_driving``, seeds 1 / 2, 16 windows each), mean depth error at 10 m,
-``"scale"`` -> ``"matching"``: indoor dt = 4 3.36 -> 0.40 m / 2.03 -> 0.43 m (single windows of the
-old method were 38 and 19 m off), indoor dt = 1 0.91 -> 0.55 m / 1.74 -> 0.40 m, driving dt = 1
-1.10 -> 0.65 m / 1.91 -> 0.89 m (mean GT depths 3.9-4.1 m indoors, 6.7 m driving).
+``indoor_flying`` and ``outdoor_driving``, seeds 1 / 2, 16 windows each), ``"scale"`` -> ``"matching"``:
+mean depth error at 10 m indoor dt = 4 3.36 -> 0.40 m / 2.03 -> 0.43 m (single windows of the old
+method were 38 and 19 m off), indoor dt = 1 0.91 -> 0.55 m / 1.74 -> 0.40 m, driving dt = 1 1.10 ->
+0.65 m / 1.91 -> 0.89 m (mean GT depths 3.9-4.1 m indoors, 6.7 m driving); ARPE (the refined motion)
+50.3 -> 21.7 / 15.2 -> 5.4 deg, 76.2 -> 64.6 / 37.5 -> 20.9 deg, 19.6 -> 9.6 / 30.4 -> 16.2 deg; ARRE
+1.3-3x lower (indoor dt = 4: 0.0040 -> 0.0016 / 0.0042 -> 0.0013 rad). The refinement on 30,000
+events rather than 15,000: driving ARPE 16.2 -> 9.6 / 23.0 -> 16.2 deg (all events of an indoor
+dt = 4 window, about 50,000: 21.7 -> 20.0 deg).
 
 Flags (the monocular result is returned, scale unknown, depth stored as relative): ``no_right_events``
 (fewer than ``min_events`` right events), ``stereo_ambiguous`` (above); and the monocular flags.
@@ -43,11 +51,14 @@ from dataclasses import replace
 
 import numpy as np
 from scipy.ndimage import gaussian_filter
+from scipy.optimize import minimize
 
 from .camera import CameraError, PinholeCamera
 from .egomotion import EgomotionConfig, EgomotionResult, EgomotionSolver
 from .events import Events
 from .loss_kernels import sample, splat
+from .motion_models import rotation_basis, translation_basis
+from .patch_flow import _blas_controller
 from .patch_model import PatchGrid
 from .stereo_matching import fill_nearest, match_disparity
 
@@ -89,6 +100,9 @@ class StereoEgomotionSolver:
             (else ``stereo_ambiguous``). Measured: the simulator's stereo windows match 93-99.6 % of
             their event pixels at median correlations 0.93-0.985; a right window of another texture
             "matched" 43 % at a median of 0.58.
+        refine_motion, refine_max_events, refine_max_iter: (``"matching"``) with the matched metric depth
+            held fixed, ``w`` and ``v`` are refined by L-BFGS-B on the timestamp loss (module docstring),
+            on at most ``refine_max_events`` events (stride subsample) and ``refine_max_iter`` iterations.
     """
 
     method = "stereo-egomotion"
@@ -97,7 +111,8 @@ class StereoEgomotionSolver:
                  config: EgomotionConfig | None = None, speeds_m_per_s=None, blur_px: float = 1.0,
                  patch_px: int = 32, depth_method: str = "matching", max_disparity_px: int | None = None,
                  match_radius: int = 11, match_shift_window: int = 11, match_min_ncc: float = 0.5,
-                 min_matched_fraction: float = 0.2, min_median_ncc: float = 0.7) -> None:
+                 min_matched_fraction: float = 0.2, min_median_ncc: float = 0.7, refine_motion: bool = True,
+                 refine_max_events: int = 30000, refine_max_iter: int = 60) -> None:
         config = EgomotionConfig() if config is None else config
         speeds_m_per_s = DEFAULT_SPEEDS_M_PER_S if speeds_m_per_s is None else speeds_m_per_s
         if left.sensor_size != right.sensor_size:
@@ -139,6 +154,11 @@ class StereoEgomotionSolver:
         self.match_min_ncc = float(match_min_ncc)
         self.min_matched_fraction = float(min_matched_fraction)
         self.min_median_ncc = float(min_median_ncc)
+        if int(refine_max_events) < 1 or int(refine_max_iter) < 1:
+            raise ValueError("refine_max_events and refine_max_iter must be >= 1")
+        self.refine_motion = bool(refine_motion)
+        self.refine_max_events = int(refine_max_events)
+        self.refine_max_iter = int(refine_max_iter)
 
     def settings(self) -> dict:
         """The stereo step's settings (plain values, for result-file attributes)."""
@@ -146,7 +166,9 @@ class StereoEgomotionSolver:
         if self.depth_method == "matching":
             out.update(max_disparity_px=self.max_disparity_px, match_radius=self.match_radius,
                        match_shift_window=self.match_shift_window, match_min_ncc=self.match_min_ncc,
-                       min_matched_fraction=self.min_matched_fraction, min_median_ncc=self.min_median_ncc)
+                       min_matched_fraction=self.min_matched_fraction, min_median_ncc=self.min_median_ncc,
+                       refine_motion=self.refine_motion, refine_max_events=self.refine_max_events,
+                       refine_max_iter=self.refine_max_iter)
         else:
             out.update(patch_px=self.patch_px, speeds_m_per_s=[float(self.speeds[0]), float(self.speeds[-1]),
                                                                  int(self.speeds.size)])
@@ -248,7 +270,8 @@ class StereoEgomotionSolver:
         fraction = float(matched.sum()) / max(1, int(pixels.sum()))
         extras = {"stereo_matched_fraction": np.float64(fraction),
                   "stereo_ncc": np.float64(np.median(peak[matched])) if matched.any() else np.float64(np.nan)}
-        if fraction < self.min_matched_fraction or not matched.any() or not extras["stereo_ncc"] >= self.min_median_ncc:
+        convincing = matched.any() and extras["stereo_ncc"] >= self.min_median_ncc
+        if fraction < self.min_matched_fraction or not convincing:
             return replace(mono, status="stereo_ambiguous", seconds=time.perf_counter() - start,
                            extras={**mono.extras, **extras})
         inverse_depth = fill_nearest(np.where(matched, disparity, np.nan)) / fb
@@ -260,9 +283,66 @@ class StereoEgomotionSolver:
         if not np.isfinite(speed):  # the monocular depth has no positive value where matched: keep |v| = 1
             return replace(mono, status="stereo_ambiguous", seconds=time.perf_counter() - start,
                            extras={**mono.extras, **extras})
-        return replace(mono, linear_velocity=mono.linear_velocity * speed,
-                       inverse_depth=inverse_depth.astype(np.float32), metric=True,
+        omega = mono.angular_velocity_rad_per_s
+        vel = mono.linear_velocity * speed
+        flow_out, loss_after = mono.flow_px_per_s, mono.loss_after
+        if self.refine_motion:
+            refined = self._refine_motion(events, t0_s, duration, inverse_depth, omega, vel)
+            if refined is not None:
+                omega, vel, loss_after = refined
+                flow_out = self.mono._dense().flow(omega, vel, inverse_depth).astype(np.float32)
+            extras["stereo_motion_refined"] = np.int64(refined is not None)
+        return replace(mono, angular_velocity_rad_per_s=omega, linear_velocity=vel, flow_px_per_s=flow_out,
+                       loss_after=loss_after, inverse_depth=inverse_depth.astype(np.float32), metric=True,
                        seconds=mono.seconds + time.perf_counter() - start, extras={**mono.extras, **extras})
+
+    def _refine_motion(self, events: Events, t0_s: float, duration: float, inverse_depth: np.ndarray, omega, vel):
+        """(w [rad/s], v [m/s], loss_after) minimising the timestamp loss with ``inverse_depth`` (1/m, dense)
+        held fixed, from ``(omega, vel)``; None where the start is already the lowest or the solve fails.
+
+        With the depth known the rigid flow is linear in the six parameters, ``u = Bu w + rho Au v``
+        (per-window units), so each evaluation is one fused kernel call
+        (:meth:`cmax.loss_kernels.TimestampLoss.linear_field`), as the rotation solve's.
+        """
+        mono = self.mono
+        win = mono._prepare(events, t0_s, t0_s + duration)
+        if isinstance(win, str):
+            return None
+        grid = PatchGrid(self.left.sensor_size, float(max(self.left.sensor_size)), "constant")
+        level, xs, ys = mono._level(win, grid, 1.0, self.refine_max_events)
+        rho = sample(inverse_depth, xs, ys)
+        bu, bv = rotation_basis(self.left, xs, ys)
+        au, av = translation_basis(self.left, xs, ys)
+        wu = np.ascontiguousarray(np.hstack([bu, rho[:, None] * au]) * level.scale)
+        wv = np.ascontiguousarray(np.hstack([bv, rho[:, None] * av]) * level.scale)
+        idx = np.ascontiguousarray(np.broadcast_to(np.arange(6), wu.shape))
+
+        def fun(theta):
+            value, grad = level.loss.linear_field(level.x, level.y, level.tau, level.pol, idx, wu, idx, wv, theta)
+            return value / level.z, grad / level.z
+
+        # bounds: per parameter (the others at zero), 90 % of the events' flows within the canvas margin
+        # (a bound from the largest flow would hold v to the nearest matched point: 0.1 m per window at
+        # MVSEC's baseline, below a car's motion per frame)
+        margin = float(self.config.canvas_margin_px)
+        peak = np.maximum(np.percentile(np.abs(wu), 90, axis=0), np.percentile(np.abs(wv), 90, axis=0)) / level.scale
+        bounds = [(-margin / p, margin / p) if p > 0 else (None, None) for p in peak]
+        start = np.concatenate([np.asarray(omega, np.float64), np.asarray(vel, np.float64)]) * duration
+        lo = np.array([b[0] if b[0] is not None else -np.inf for b in bounds])
+        start = np.clip(start, lo, -lo)
+        f0 = fun(start)[0]
+        with _blas_controller().limit(limits=1, user_api="blas"):
+            res = minimize(fun, start, jac=True, method="L-BFGS-B", bounds=bounds,
+                           options={"maxiter": self.refine_max_iter, "ftol": 1e-9, "gtol": 1e-12, "maxcor": 10})
+        if not (np.all(np.isfinite(res.x)) and res.fun < f0):
+            return None
+        theta = res.x
+        full, fx, fy = mono._full_loss(win)
+        frho = sample(inverse_depth, fx, fy)
+        ru, rv = rotation_basis(self.left, fx, fy)
+        tu, tv = translation_basis(self.left, fx, fy)
+        after = full(ru @ theta[:3] + frho * (tu @ theta[3:]), rv @ theta[:3] + frho * (tv @ theta[3:]))
+        return theta[:3] / duration, theta[3:] / duration, float(after)
 
     def _scale(self, mono: EgomotionResult, events: Events, right: Events, t0_s: float, duration: float,
                flow: np.ndarray, start: float) -> EgomotionResult:

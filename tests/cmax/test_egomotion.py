@@ -21,6 +21,10 @@ def _aee(pred, gt):
             float(np.mean(np.linalg.norm(gt[:, has], axis=0))))
 
 
+def _angle_deg(a, b):
+    return float(np.degrees(np.arccos(np.clip(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)), -1.0, 1.0))))
+
+
 def _field_window(flow, seed=0, contrast=0.2, steps=40, shift_x=0.0):
     """Events on integer pixels of a texture moving with the constant (2, H, W) field ``flow`` (px per
     window, window [0, 1) s): intensity at q and time s is texture(q + (shift_x, 0) - s f(q)) (a
@@ -137,12 +141,13 @@ def test_stereo_makes_speed_and_depth_metric(method):
     flow = rigid_flow_dense(CAM, w_true, v_true, rho)
     left = _field_window(flow, seed=4)
     right = _field_window(flow, seed=4, shift_x=CAM.fx * 1.0 * rho)  # disparity fx b rho: 6 and 24 px
-    # the median of three dither seeds (see test_rigid_motion_direction_and_depth_order): the speed
-    # follows the monocular direction's error (20-27 deg here). Measured over seeds 0-4 (2026-12-13):
-    # matching: speed 1.16-1.36 m/s, box 0.1237-0.1251 1/m, wall 0.0300-0.0301 1/m (99 % of the event
-    # pixels matched); scale: speed 1.15-1.36 m/s, box 0.136-0.145 1/m, wall 0.0305-0.0314 1/m
-    box_tol, wall_tol = {"matching": (0.06, 0.02), "scale": (0.25, 0.15)}[method]
-    speeds, boxes, walls = [], [], []
+    # the median of three dither seeds (see test_rigid_motion_direction_and_depth_order). Measured over
+    # seeds 0-4 (2026-12-13): matching (motion refined on the matched depth): speed 0.945-0.991 m/s,
+    # direction 0.6-2.8 deg off, |w error| 0.0001-0.0019 rad/s, box 0.1237-0.1251 1/m, wall 0.0300-0.0301
+    # 1/m (99 % of the event pixels matched); without the refinement the monocular direction stays 22-25
+    # deg off (speed 1.16-1.36); scale: speed 1.15-1.36 m/s, box 0.136-0.145 1/m, wall 0.0305-0.0314 1/m
+    box_tol, wall_tol, speed_tol = {"matching": (0.06, 0.02, 0.15), "scale": (0.25, 0.15, 0.5)}[method]
+    speeds, boxes, walls, angles, w_errors = [], [], [], [], []
     for seed in (0, 1, 2):
         solver = StereoEgomotionSolver(CAM, right_cam, right, config=EgomotionConfig(dither_seed=seed),
                                        depth_method=method)
@@ -153,9 +158,16 @@ def test_stereo_makes_speed_and_depth_metric(method):
         speeds.append(np.linalg.norm(r.linear_velocity))
         boxes.append(np.median(r.inverse_depth[70:110, 90:150]))
         walls.append(np.median(r.inverse_depth[:, :30]))
-    assert np.median(speeds) == pytest.approx(1.0, rel=0.5)
+        angles.append(_angle_deg(r.linear_velocity, v_true))
+        w_errors.append(np.linalg.norm(r.angular_velocity_rad_per_s - w_true))
+    assert np.median(speeds) == pytest.approx(1.0, rel=speed_tol)
     assert np.median(boxes) == pytest.approx(0.12, rel=box_tol)
     assert np.median(walls) == pytest.approx(0.03, rel=wall_tol)
+    if method == "matching":
+        assert np.median(angles) < 6.0 and np.median(w_errors) < 0.005
+        plain = StereoEgomotionSolver(CAM, right_cam, right, refine_motion=False).solve(left, 0.0, 1.0)
+        assert "stereo_motion_refined" not in plain.extras
+        assert _angle_deg(plain.linear_velocity, v_true) > 15.0  # the monocular direction (measured 25.3)
     # a right window without events: the monocular answer, flagged
     empty = right.slice_index(0, 0)
     assert solver.solve(left, 0.0, 1.0, right_events=empty).status == "no_right_events"
