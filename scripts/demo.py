@@ -6,13 +6,16 @@ On the embedded default (no download), for each demo sequence (a small simulated
 
 1. ``cmax solve`` per-patch flow on the frame windows, dt = 1 (on the 15,000 events centred on each
    window, ``--min-window-events``) and dt = 4;
-2. ``cmax solve --method egomotion`` (angular and linear velocity, per-patch depth), dt = 4;
+2. ``cmax solve --method egomotion`` (angular and linear velocity, per-patch depth), dt = 4, and, where
+   the data file holds the right camera's events, ``--method stereo-egomotion`` (metric depth and
+   velocity), dt = 4;
 3. ``cmax predict`` the flow network (the checkpoint kept in the repository, trained by ``cmax train``:
    see ``learned/checkpoints/README.md``), dt = 1 and dt = 4, on the 30,000 events centred on each
    window (15,000 for indoor dt = 1, as the paper evaluates);
 4. ``cmax evaluate`` every result file against the ground truth (standard protocol), and a zero-flow
    result of the same windows as the reference row, then the tables
-   (flow dt = 1 and dt = 4: AEE and % outlier; egomotion: ARPE / ARRE) printed and written as
+   (flow dt = 1 and dt = 4: AEE and % outlier; egomotion: ARPE / ARRE; depth error at 10 / 20 / 30 m)
+   printed and written as
    ``OUT/tables.md`` and ``OUT/tables.tex``, and a side-by-side flow figure per sequence
    (``OUT/figures/``);
 5. ``cmax solve`` on the bundled real DAVIS 346 recording (no ground truth): the loss reduction and a
@@ -20,7 +23,7 @@ On the embedded default (no download), for each demo sequence (a small simulated
 
 Every step is one ``cmax`` subcommand run in-process (:func:`scripts.cli.main`), so the tables are what
 ``cmax evaluate`` computes. ``--quick`` runs shorter sequences (1 s and 0.8 s instead of 4 s and 3 s;
-on 2 cores about 1 minute instead of 3.5). ``--mvsec DIR`` runs steps 1-4 on a real MVSEC folder
+on 2 cores about 1.5 minutes instead of 5.5). ``--mvsec DIR`` runs steps 1-4 on a real MVSEC folder
 instead (``outdoor_day1``, ``indoor_flying1``-``3``: ``<seq>_data.hdf5``, ``<seq>_gt.hdf5`` and the
 calibration folder ``<scene>_calib/`` or ``<seq>_calib/`` holding ``camchain-*.yaml`` for the egomotion
 solver), with a message naming whatever is missing.
@@ -48,8 +51,13 @@ CACHE_FORMAT = 1
 
 METHOD_PATCH = "CMax patch flow"
 METHOD_EGO = "CMax egomotion"
+METHOD_STEREO = "CMax stereo egomotion"
 METHOD_NET = "network (EV-FlowNet quarter)"
 METHOD_ZERO = "zero flow (reference)"
+
+#: The tables' row order: evaluation folders are ``<slug>_dt<k>``, sorted.
+_SLUGS = {METHOD_ZERO: "0_zero", METHOD_PATCH: "1_patch", METHOD_EGO: "2_egomotion", METHOD_STEREO: "2_stereo",
+          METHOD_NET: "3_network"}
 
 
 class DemoError(ValueError):
@@ -209,6 +217,15 @@ def _run_sequence(name: str, paths: dict, out: Path, checkpoint: Path, jobs: int
         _cmax(["solve", data, "--dt", "4", "--method", "egomotion", "--calib", str(paths["calib"]), "--jobs",
                str(jobs), "--out", str(pred), "--overwrite", *quiet], f"the egomotion solver on {name}")
         results[(METHOD_EGO, 4)] = pred
+        if _has_right_events(paths["data"]):
+            pred = runs / "stereo_dt4.h5"
+            _cmax(["solve", data, "--dt", "4", "--method", "stereo-egomotion", "--calib", str(paths["calib"]),
+                   "--jobs", str(jobs), "--out", str(pred), "--overwrite", *quiet],
+                  f"the stereo egomotion solver on {name}")
+            results[(METHOD_STEREO, 4)] = pred
+        else:
+            _say(f"cmax demo: note: {name}: no right-camera events in {Path(data).name}; the stereo egomotion "
+                 "solver is skipped for it")
     for dt in (1, 4):
         pred = runs / f"network_dt{dt}.h5"
         pred.unlink(missing_ok=True)
@@ -218,21 +235,34 @@ def _run_sequence(name: str, paths: dict, out: Path, checkpoint: Path, jobs: int
                "--num-events", count, "--full-sensor", *quiet], f"the network on {name}, dt = {dt}")
         results[(METHOD_NET, dt)] = pred
     for (method, dt), pred in results.items():
-        slug = {METHOD_ZERO: "0_zero", METHOD_PATCH: "1_patch", METHOD_EGO: "2_egomotion",
-                METHOD_NET: "3_network"}[method]  # the tables' row order
+        slug = _SLUGS[method]
         _evaluate(name, paths, pred, dt, method, out / "eval" / name / f"{slug}_dt{dt}", progress, all_windows,
                   figures)
     return results
 
 
+def _has_right_events(data) -> bool:
+    """Whether the MVSEC file holds right-camera events (the stereo solver's input)."""
+    from cmax.mvsec import MvsecData, MvsecFormatError
+
+    try:
+        with MvsecData(data, "right") as right:
+            return right.num_events > 0
+    except (MvsecFormatError, OSError, KeyError):
+        return False
+
+
 def _tables(out: Path, names: list[str]) -> str:
-    from eval.tables import egomotion_table, flow_table, load_results, write_text_atomic
+    from eval.tables import depth_table, egomotion_table, flow_table, load_results, write_text_atomic
 
     res = load_results([out / "eval"])
     parts = {fmt: [flow_table(res.flow, fmt, sequences=tuple(names))] for fmt in ("markdown", "latex")}
     if res.egomotion:
         for fmt in parts:
             parts[fmt].append(egomotion_table(res.egomotion, fmt, sequences=tuple(names)))
+    if res.depth:
+        for fmt in parts:
+            parts[fmt].append(depth_table(res.depth, fmt, sequences=tuple(names)))
     text = {fmt: "\n".join(p) for fmt, p in parts.items()}
     write_text_atomic(out / "tables.md", text["markdown"])
     write_text_atomic(out / "tables.tex", text["latex"])

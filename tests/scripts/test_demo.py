@@ -12,7 +12,16 @@ import pytest
 from eval.simulator import simulate
 from learned.train import TrainConfig, train
 from scripts.cli import main
-from scripts.demo import METHOD_EGO, METHOD_NET, METHOD_PATCH, METHOD_ZERO, DemoError, DemoSequence, run_demo
+from scripts.demo import (
+    METHOD_EGO,
+    METHOD_NET,
+    METHOD_PATCH,
+    METHOD_STEREO,
+    METHOD_ZERO,
+    DemoError,
+    DemoSequence,
+    run_demo,
+)
 
 SEQS = (DemoSequence("indoor_flying", 1, 0.25, "tiny_indoor", camera_scale=0.5),
         DemoSequence("outdoor_driving", 1, 0.2, "tiny_driving", camera_scale=0.5))
@@ -43,7 +52,7 @@ def test_demo_tables_hold_every_method_on_every_sequence(demo_run):
     out, first = demo_run
     md = (out / "tables.md").read_text()
     tex = (out / "tables.tex").read_text()
-    for method in (METHOD_PATCH, METHOD_EGO, METHOD_NET, METHOD_ZERO):
+    for method in (METHOD_PATCH, METHOD_EGO, METHOD_STEREO, METHOD_NET, METHOD_ZERO):
         assert method in md and method.replace("_", r"\_") in tex
     for seq in ("tiny_indoor", "tiny_driving"):
         assert seq in md
@@ -52,12 +61,17 @@ def test_demo_tables_hold_every_method_on_every_sequence(demo_run):
     # every (sequence, method, dt) was scored by cmax evaluate, and the table shows those numbers
     for seq in ("tiny_indoor", "tiny_driving"):
         for key in ("0_zero_dt1", "1_patch_dt1", "3_network_dt1", "0_zero_dt4", "1_patch_dt4", "2_egomotion_dt4",
-                    "3_network_dt4"):
+                    "2_stereo_dt4", "3_network_dt4"):
             m = metrics[f"{seq}/{key}/metrics.json"]
             assert m["sequence"] == seq and m["sequence_metrics"]["n_windows"] > 0
         patch = metrics[f"{seq}/1_patch_dt4/metrics.json"]["sequence_metrics"]["aee"]
         assert f"{patch:.2f}" in md
         assert "egomotion" in metrics[f"{seq}/2_egomotion_dt4/metrics.json"]
+        stereo = metrics[f"{seq}/2_stereo_dt4/metrics.json"]
+        assert "egomotion" in stereo
+        if "depth" in stereo:  # windows the solve reports ok, with GT depth
+            assert f"{stereo['depth']['10']:.2f}" in md
+    assert "Average depth error" in md
     # the solver does better than doing nothing on the indoor sequence (the figures are real)
     zero = metrics["tiny_indoor/0_zero_dt4/metrics.json"]["sequence_metrics"]["aee"]
     solved = metrics["tiny_indoor/1_patch_dt4/metrics.json"]["sequence_metrics"]["aee"]
