@@ -93,7 +93,7 @@ class StereoEgomotionSolver:
         patch_px: patches of the per-patch depth refinement (``"scale"``).
         depth_method: ``"matching"`` (default) or ``"scale"`` (module docstring).
         max_disparity_px, match_radius, match_shift_window, match_min_ncc: the matching's disparity range
-            (px; default 48, at most the image width less one: 48 px is 0.45 m at MVSEC's 226 px x 10 cm),
+            (px; default 48, at most the image width less one: 48 px is 0.47 m at 226 px x 10 cm, MVSEC),
             window radius, shiftable-window size and matching threshold
             (:func:`cmax.stereo_matching.match_disparity`); min_matched_fraction: the share of the left
             event pixels that must be matched, and min_median_ncc the median correlation over them
