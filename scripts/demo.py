@@ -15,11 +15,12 @@ On the embedded default (no download), for each demo sequence (a small simulated
 4. ``cmax evaluate`` every result file against the ground truth (standard protocol), and a zero-flow
    result of the same windows as the reference row, then the tables
    (flow dt = 1 and dt = 4: AEE and % outlier; egomotion: ARPE / ARRE; depth error at 10 / 20 / 30 m)
-   printed and written as
-   ``OUT/tables.md`` and ``OUT/tables.tex``, and a side-by-side flow figure per sequence
+   printed and written as ``OUT/tables.md`` and ``OUT/tables.tex``, and a side-by-side flow figure per
+   sequence
    (``OUT/figures/``);
-5. ``cmax solve`` on the bundled real DAVIS 346 recording (no ground truth): the loss reduction and a
-   figure of the images of warped events before / after.
+5. ``cmax solve`` on the bundled real DAVIS 346 recording (no ground truth; 30 ms windows, each solved
+   on the 2,000 events centred on it): the loss reduction and a figure of the images of warped events
+   before / after.
 
 Every step is one ``cmax`` subcommand run in-process (:func:`scripts.cli.main`), so the tables are what
 ``cmax evaluate`` computes. ``--quick`` runs shorter sequences (1 s and 0.8 s instead of 4 s and 3 s;
@@ -288,7 +289,10 @@ def _real_recording(out: Path, jobs: int, progress: bool) -> None:
     if not REAL_RECORDING.is_file():
         _say(f"cmax demo: note: the bundled recording {REAL_RECORDING} is not in this installation; skipped")
         return
-    _cmax(["solve", str(REAL_RECORDING), "--sensor-size", "260", "346", "--window-ms", "30", "--jobs", str(jobs),
+    # each 30 ms window (about 1,000 events) solved on the 2,000 events centred on it: the loss then falls
+    # on all 79 windows' own events (76 without; tests/scripts/test_cli.py)
+    _cmax(["solve", str(REAL_RECORDING), "--sensor-size", "260", "346", "--window-ms", "30",
+           "--min-window-events", "2000", "--jobs", str(jobs),
            "--out", str(out / "davis346_flow.h5"), "--overwrite", "--figure", str(out / "davis346_before_after.png")]
           + ([] if progress else ["--no-progress"]), "the patch-flow solver on the real DAVIS 346 recording")
 

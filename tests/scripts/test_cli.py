@@ -274,3 +274,47 @@ def test_smoke_real_davis346_sample(tmp_path, capsys):
     assert r.sensor_size == (260, 346) and r.num_events.sum() == 3000
     assert all(s in ("ok", "too_few_events") for s in r.status) and "ok" in r.status
     assert np.all(np.isfinite(r.flow_px_per_s))
+
+
+def test_real_recording_every_window_with_min_window_events(tmp_path, capsys):
+    """The bundled recording, every 30 ms window solved on the 2,000 events centred on it (the demo's
+    settings): on each window's own events the flow lowers the loss and (Gaussian-smoothed, 1 px) the
+    image of warped events keeps or gains contrast."""
+    from scipy.ndimage import gaussian_filter
+
+    from cmax.events import load_npz
+    from cmax.loss_kernels import TimestampLoss, splat
+
+    data = ROOT / "tests" / "data" / "davis346_sample.npz"
+    out = tmp_path / "real.h5"
+    rc, _, err = _run(capsys, data, "--out", out, "--window-ms", 30, "--sensor-size", 260, 346,
+                      "--min-window-events", 2000)
+    assert rc == 0, err
+    r = read_result(out)
+    assert len(r) == 79 and all(s == "ok" for s in r.status)
+    events = load_npz(data, sensor_size=(260, 346))
+    h, w, m = 260, 346, 48
+    loss = TimestampLoss((h + 2 * m, w + 2 * m), (0.0, 1.0), 0.05, normalize=False)
+    gains, ratios = [], []
+    for k in range(len(r)):
+        t0, t1 = float(r.t0_s[k]), float(r.t1_s[k])
+        e = events.slice_time(t0, t1)
+        x, y = e.x.astype(np.float64), e.y.astype(np.float64)
+        tau = (e.t - t0) / (t1 - t0)
+        pol = (e.p <= 0).astype(np.int64)
+        iy, ix = np.round(y).astype(int), np.round(x).astype(int)
+        u = r.flow_px_per_s[k, 0, iy, ix].astype(np.float64) * (t1 - t0)
+        v = r.flow_px_per_s[k, 1, iy, ix].astype(np.float64) * (t1 - t0)
+        rng = np.random.default_rng(0)  # the solver's 0.7 px dither of integer coordinates
+        xd, yd = x + (rng.random(x.size) - 0.5) * 0.7 + m, y + (rng.random(x.size) - 0.5) * 0.7 + m
+        zero = np.zeros_like(u)
+        gains.append(1.0 - loss(xd, yd, tau, pol, u, v, grad=False) / loss(xd, yd, tau, pol, zero, zero, grad=False))
+        one = np.zeros(x.size, np.int64)
+        before = gaussian_filter(splat(x, y, (h, w), one)[0], 1.0).var()
+        after = gaussian_filter(splat(x + (0.5 - tau) * u, y + (0.5 - tau) * v, (h, w), one)[0], 1.0).var()
+        ratios.append(after / before)
+    # measured (2026-12-13): loss lower on all 79 windows, by 7.9 % or more (mean 13.7 %); contrast higher on
+    # 77, the other two at 0.996 of zero flow's. Without --min-window-events: loss lower on 76 (three
+    # windows of about 940 events reported as no motion), contrast higher on 70, down to 0.984.
+    assert min(gains) > 0.05
+    assert min(ratios) > 0.99 and np.mean(np.array(ratios) > 1.0) > 0.95
