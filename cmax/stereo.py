@@ -17,7 +17,12 @@ direction's error). With the depth known, the rigid flow ``Bu w + rho Au v`` is 
 starting from the monocular ``w`` and ``v = speed v_1`` (speed: the median over the matched event
 pixels of ``rho_1 / rho``), L-BFGS-B on the timestamp loss refines the six parameters
 (``refine_motion``), which makes ``v`` metric and corrects the monocular direction; the dense flow is
-then the rigid flow of the refined motion and the matched depth. Flagged ``stereo_ambiguous`` when
+then the rigid flow of the refined motion and the matched depth. The refinement is kept where its
+timestamp loss is at most ``refine_max_loss_increase`` (1 %) above the monocular solution's (which has
+a free depth per patch, so it is usually a little lower): where the disparities are sub-pixel the
+matched depth is too coarse for the flow (the half-scale drive of issue 7, 173 x 130 px, median
+disparity 0.75 px: flow AEE 0.71 px monocular, 1.78 px with every refinement kept, 0.80 px with the
+1 % test, 1.25 px with 3 %). Flagged ``stereo_ambiguous`` when
 fewer than ``min_matched_fraction`` of the left event pixels are matched or their median correlation
 is below ``min_median_ncc``.
 
@@ -35,10 +40,10 @@ Measured on the simulator's stereo sequences (``python benchmarks/stereo_depth.p
 mean depth error at 10 m indoor dt = 4 3.36 -> 0.40 m / 2.03 -> 0.43 m (single windows of the old
 method were 38 and 19 m off), indoor dt = 1 0.91 -> 0.55 m / 1.74 -> 0.40 m, driving dt = 1 1.10 ->
 0.65 m / 1.91 -> 0.89 m (mean GT depths 3.9-4.1 m indoors, 6.7 m driving); ARPE (the refined motion)
-50.3 -> 21.7 / 15.2 -> 5.4 deg, 76.2 -> 64.6 / 37.5 -> 20.9 deg, 19.6 -> 9.6 / 30.4 -> 16.2 deg; ARRE
-1.3-3x lower (indoor dt = 4: 0.0040 -> 0.0016 / 0.0042 -> 0.0013 rad). The refinement on 30,000
-events rather than 15,000: driving ARPE 16.2 -> 9.6 / 23.0 -> 16.2 deg (all events of an indoor
-dt = 4 window, about 50,000: 21.7 -> 20.0 deg).
+50.3 -> 21.7 / 15.2 -> 5.4 deg, 76.2 -> 71.0 / 37.5 -> 20.9 deg, 19.6 -> 9.6 / 30.4 -> 19.9 deg; ARRE
+1.3-3.2x lower (indoor dt = 4: 0.0040 -> 0.0016 / 0.0042 -> 0.0013 rad). Without the 1 % test the two
+changed cases were 64.6 and 16.2 deg. The refinement on 30,000 events rather than 15,000: driving ARPE
+16.2 -> 9.6 / 23.0 -> 16.2 deg (all events of an indoor dt = 4 window, about 50,000: 21.7 -> 20.0 deg).
 
 Flags (the monocular result is returned, scale unknown, depth stored as relative): ``no_right_events``
 (fewer than ``min_events`` right events), ``stereo_ambiguous`` (above); and the monocular flags.
@@ -100,9 +105,11 @@ class StereoEgomotionSolver:
             (else ``stereo_ambiguous``). Measured: the simulator's stereo windows match 93-99.6 % of
             their event pixels at median correlations 0.93-0.985; a right window of another texture
             "matched" 43 % at a median of 0.58.
-        refine_motion, refine_max_events, refine_max_iter: (``"matching"``) with the matched metric depth
-            held fixed, ``w`` and ``v`` are refined by L-BFGS-B on the timestamp loss (module docstring),
-            on at most ``refine_max_events`` events (stride subsample) and ``refine_max_iter`` iterations.
+        refine_motion, refine_max_events, refine_max_iter, refine_max_loss_increase: (``"matching"``) with
+            the matched metric depth held fixed, ``w`` and ``v`` are refined by L-BFGS-B on the timestamp
+            loss (module docstring), on at most ``refine_max_events`` events (stride subsample) and
+            ``refine_max_iter`` iterations; kept where the loss ends at most ``refine_max_loss_increase``
+            (relative) above the monocular solution's.
     """
 
     method = "stereo-egomotion"
@@ -112,7 +119,8 @@ class StereoEgomotionSolver:
                  patch_px: int = 32, depth_method: str = "matching", max_disparity_px: int | None = None,
                  match_radius: int = 11, match_shift_window: int = 11, match_min_ncc: float = 0.5,
                  min_matched_fraction: float = 0.2, min_median_ncc: float = 0.7, refine_motion: bool = True,
-                 refine_max_events: int = 30000, refine_max_iter: int = 60) -> None:
+                 refine_max_events: int = 30000, refine_max_iter: int = 60,
+                 refine_max_loss_increase: float = 0.01) -> None:
         config = EgomotionConfig() if config is None else config
         speeds_m_per_s = DEFAULT_SPEEDS_M_PER_S if speeds_m_per_s is None else speeds_m_per_s
         if left.sensor_size != right.sensor_size:
@@ -159,6 +167,9 @@ class StereoEgomotionSolver:
         self.refine_motion = bool(refine_motion)
         self.refine_max_events = int(refine_max_events)
         self.refine_max_iter = int(refine_max_iter)
+        if not refine_max_loss_increase >= 0:
+            raise ValueError(f"refine_max_loss_increase must be >= 0, got {refine_max_loss_increase}")
+        self.refine_max_loss_increase = float(refine_max_loss_increase)
 
     def settings(self) -> dict:
         """The stereo step's settings (plain values, for result-file attributes)."""
@@ -168,7 +179,7 @@ class StereoEgomotionSolver:
                        match_shift_window=self.match_shift_window, match_min_ncc=self.match_min_ncc,
                        min_matched_fraction=self.min_matched_fraction, min_median_ncc=self.min_median_ncc,
                        refine_motion=self.refine_motion, refine_max_events=self.refine_max_events,
-                       refine_max_iter=self.refine_max_iter)
+                       refine_max_iter=self.refine_max_iter, refine_max_loss_increase=self.refine_max_loss_increase)
         else:
             out.update(patch_px=self.patch_px, speeds_m_per_s=[float(self.speeds[0]), float(self.speeds[-1]),
                                                                  int(self.speeds.size)])
@@ -288,6 +299,8 @@ class StereoEgomotionSolver:
         flow_out, loss_after = mono.flow_px_per_s, mono.loss_after
         if self.refine_motion:
             refined = self._refine_motion(events, t0_s, duration, inverse_depth, omega, vel)
+            if refined is not None and not refined[2] <= mono.loss_after * (1.0 + self.refine_max_loss_increase):
+                refined = None  # the matched depth explains the events clearly worse than the monocular one
             if refined is not None:
                 omega, vel, loss_after = refined
                 flow_out = self.mono._dense().flow(omega, vel, inverse_depth).astype(np.float32)

@@ -159,6 +159,8 @@ def test_stereo_makes_speed_and_depth_metric(method):
         boxes.append(np.median(r.inverse_depth[70:110, 90:150]))
         walls.append(np.median(r.inverse_depth[:, :30]))
         angles.append(_angle_deg(r.linear_velocity, v_true))
+        if method == "matching":  # the refinement passed its loss test (within 1 % of the monocular loss)
+            assert r.extras["stereo_motion_refined"] == 1
         w_errors.append(np.linalg.norm(r.angular_velocity_rad_per_s - w_true))
     assert np.median(speeds) == pytest.approx(1.0, rel=speed_tol)
     assert np.median(boxes) == pytest.approx(0.12, rel=box_tol)
@@ -184,6 +186,8 @@ def test_stereo_makes_speed_and_depth_metric(method):
         StereoEgomotionSolver(CAM, right_cam, right, depth_method="sgm")
     with pytest.raises(ValueError, match="max_disparity_px"):
         StereoEgomotionSolver(CAM, right_cam, right, max_disparity_px=SHAPE[1])
+    with pytest.raises(ValueError, match="refine_max_loss_increase"):
+        StereoEgomotionSolver(CAM, right_cam, right, refine_max_loss_increase=-0.1)
 
 
 def test_no_motion_is_flagged_not_diverged():
