@@ -10,6 +10,15 @@ event's flow (u, v) in pixels per window, by the chain rule through :func:`cmax.
 * :func:`multi_reference_loss`: the sum of one of them over several reference times ("focus" at each).
 
 The IWE is unsigned (each event has weight 1) unless ``signed=True`` (weight p_i).
+
+To *measure* sharpness (not to optimise), :func:`gaussian_iwe` splats each event as a sampled Gaussian
+at its exact position (the IWE of Gallego et al. 2018, whose Dirac deltas are replaced by Gaussians of
+sigma = 1 px), and :func:`iwe_contrast` is its variance. A bilinear splat is sharper for a point on a
+pixel centre than for one between pixels, so it favours zero flow on raw (integer) sensor events: on
+the bundled DAVIS recording a flow that lowers the timestamp loss on every 30 ms window raises the
+Gaussian-smoothed (1 px) bilinear image's variance on 77 of 79 windows, the Gaussian IWE's on all 79
+(tests/scripts/test_cli.py). A sampled Gaussian of sigma >= 1 px has a sum of squares independent of
+the sub-pixel phase to ~1e-4, so the measure sees only how events pile up.
 """
 
 from __future__ import annotations
@@ -17,12 +26,15 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 
 import numpy as np
+from numba import njit
 
 from .loss_kernels import splat, splat_vjp, warp
 
 __all__ = [
+    "gaussian_iwe",
     "gradient_magnitude",
     "image_variance",
+    "iwe_contrast",
     "iwe",
     "iwe_gradient_magnitude_loss",
     "iwe_variance_loss",
@@ -93,3 +105,50 @@ def multi_reference_loss(objective: Callable, x, y, tau, u, v, shape: tuple[int,
         gu += a
         gv += b
     return total, gu, gv
+
+
+@njit(cache=True)
+def _gaussian_splat_kernel(x, y, weight, height, width, sigma, radius, out):
+    inv = 0.5 / (sigma * sigma)
+    norm = 1.0 / (2.0 * np.pi * sigma * sigma)
+    for i in range(x.shape[0]):
+        xi = x[i]
+        yi = y[i]
+        cx = int(np.floor(xi + 0.5))
+        cy = int(np.floor(yi + 0.5))
+        wi = weight[i] * norm
+        for yy in range(max(cy - radius, 0), min(cy + radius, height - 1) + 1):
+            dy = yy - yi
+            for xx in range(max(cx - radius, 0), min(cx + radius, width - 1) + 1):
+                dx = xx - xi
+                out[yy, xx] += wi * np.exp(-(dx * dx + dy * dy) * inv)
+
+
+def gaussian_iwe(x, y, shape: tuple[int, int], sigma: float = 1.0, weight=None) -> np.ndarray:
+    """(H, W) float64 image of points ``(x, y)`` (pixels; x = column), each a Gaussian of ``sigma`` px
+    (unit integral, sampled at pixel centres, truncated ``ceil(3 sigma)`` px from the point's nearest
+    pixel; weight outside the image is dropped). ``weight``: (N,) per-point weights (default 1)."""
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    y = np.ascontiguousarray(y, dtype=np.float64)
+    h, w = int(shape[0]), int(shape[1])
+    if x.ndim != 1 or y.shape != x.shape:
+        raise ValueError(f"x and y must be 1-D arrays of one length, got shapes {x.shape} and {y.shape}")
+    if h < 1 or w < 1:
+        raise ValueError(f"shape must be positive, got {shape}")
+    if not (np.isfinite(sigma) and sigma > 0):
+        raise ValueError(f"sigma must be a positive number of pixels, got {sigma}")
+    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
+        raise ValueError("x and y must be finite")
+    wts = np.ones(x.shape[0]) if weight is None else np.ascontiguousarray(weight, dtype=np.float64)
+    if wts.shape != x.shape:
+        raise ValueError(f"weight must have shape {x.shape}, got {wts.shape}")
+    out = np.zeros((h, w))
+    _gaussian_splat_kernel(x, y, wts, h, w, float(sigma), int(np.ceil(3.0 * sigma)), out)
+    return out
+
+
+def iwe_contrast(x, y, tau, u, v, shape: tuple[int, int], tau_ref: float = 0.5, sigma: float = 1.0) -> float:
+    """Sharpness of the warped events: the variance of their :func:`gaussian_iwe` at ``tau_ref``
+    (flows ``u, v`` in pixels per window; zero flow gives the plain event image's)."""
+    xw, yw = warp(x, y, tau, u, v, tau_ref)
+    return float(gaussian_iwe(xw, yw, shape, sigma).var())

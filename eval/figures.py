@@ -22,7 +22,7 @@ import numpy as np
 
 from cmax.atomic import atomic_path
 from eval.colors import color_wheel_image, flow_to_rgb
-from eval.figures_solve import warped_event_image
+from eval.figures_solve import warped_event_contrast, warped_event_image
 
 __all__ = [
     "FigureError",
@@ -191,10 +191,11 @@ def save_window_figure(path: str | os.PathLike, gt_px, pred_px, event_count, eva
         before = warped_event_image(events, None, float(t_ref_s), shape)
         after = warped_event_image(events, np.asarray(flow_px_per_s), float(t_ref_s), shape)
         top = float(np.percentile(before[before > 0], 99)) if np.any(before > 0) else 1.0
-        for ax, img, label in ((axes[4], before, "warped events, zero flow"),
-                               (axes[5], after, "warped events, predicted flow")):
+        for ax, img, label, f in ((axes[4], before, "warped events, zero flow", None),
+                                  (axes[5], after, "warped events, predicted flow", np.asarray(flow_px_per_s))):
             ax.imshow(img, cmap="gray", vmin=0, vmax=max(top, 1e-9), interpolation="nearest")
-            ax.set_title(f"{label}\nvariance {img.var():.3g}", fontsize=8)
+            contrast = warped_event_contrast(events, f, float(t_ref_s), shape)
+            ax.set_title(f"{label}\ncontrast {contrast:.3g} (Gaussian IWE)", fontsize=8)
             ax.set_xticks([])
             ax.set_yticks([])
     if title:

@@ -6,9 +6,10 @@ the window start with the flow sampled at its rounded pixel (paper eq. 4 with ``
     x'_i = x_i - F_x(round(y_i), round(x_i)) (t_i - t0),   y'_i = y_i - F_y(...) (t_i - t0),
 
 and the points are splatted bilinearly (:func:`cmax.loss_kernels.splat`). At zero flow this is the plain
-event-count image; a good flow gives a sharper (higher variance) image. The panels show the region
-holding the bulk of the window's events (axes in sensor pixels); the variance in the titles is that of
-the whole image.
+event-count image; a good flow gives a sharper image. The panels show the region holding the bulk of the
+window's events (axes in sensor pixels). The contrast in the titles is the variance, over the whole
+image, of the same points' Gaussian IWE (:func:`cmax.objectives.gaussian_iwe`, sigma 1 px): the bilinear
+image's own variance favours zero flow, whose points all sit on pixel centres.
 """
 
 from __future__ import annotations
@@ -21,9 +22,10 @@ import numpy as np
 from cmax.atomic import atomic_path
 from cmax.events import Events
 from cmax.loss_kernels import splat
+from cmax.objectives import gaussian_iwe
 from cmax.result_file import SolveResult
 
-__all__ = ["pick_windows", "save_solve_figure", "warped_event_image"]
+__all__ = ["contrast_gains", "pick_windows", "save_solve_figure", "warped_event_contrast", "warped_event_image"]
 
 
 def warped_event_image(events: Events, flow_px_per_s: np.ndarray | None, t_ref_s: float,
@@ -32,6 +34,18 @@ def warped_event_image(events: Events, flow_px_per_s: np.ndarray | None, t_ref_s
 
     ``flow_px_per_s`` (2, H, W) [px/s], or None for zero flow.
     """
+    return splat(*_warped_points(events, flow_px_per_s, t_ref_s, sensor_size), sensor_size)[0]
+
+
+def warped_event_contrast(events: Events, flow_px_per_s: np.ndarray | None, t_ref_s: float,
+                          sensor_size: tuple[int, int], sigma: float = 1.0) -> float:
+    """Sharpness of the events moved as in :func:`warped_event_image`: the variance of their Gaussian IWE
+    (:func:`cmax.objectives.gaussian_iwe`, ``sigma`` px)."""
+    return float(gaussian_iwe(*_warped_points(events, flow_px_per_s, t_ref_s, sensor_size), sensor_size,
+                              sigma).var())
+
+
+def _warped_points(events: Events, flow_px_per_s, t_ref_s: float, sensor_size) -> tuple[np.ndarray, np.ndarray]:
     h, w = int(sensor_size[0]), int(sensor_size[1])
     x = events.x.astype(np.float64)
     y = events.y.astype(np.float64)
@@ -44,7 +58,7 @@ def warped_event_image(events: Events, flow_px_per_s: np.ndarray | None, t_ref_s
         dt = events.t - float(t_ref_s)
         x = x - flow[0, row, col] * dt
         y = y - flow[1, row, col] * dt
-    return splat(x, y, (h, w))[0]
+    return x, y
 
 
 def _crop(events: Events, sensor_size: tuple[int, int], margin: int = 12) -> tuple[slice, slice]:
@@ -68,6 +82,27 @@ def pick_windows(result: SolveResult, count: int = 3) -> list[int]:
         return []
     picks = np.unique(np.linspace(0, candidates.size - 1, min(count, candidates.size)).round().astype(int))
     return [int(candidates[i]) for i in picks]
+
+
+def contrast_gains(source, result: SolveResult, max_windows: int = 500) -> tuple[np.ndarray, np.ndarray]:
+    """(window indices, contrast ratios): per ``ok`` window, :func:`warped_event_contrast` of its own
+    events at the solved flow over that at zero flow (reference time ``t0``). Windows whose zero-flow
+    image is empty are skipped; more than ``max_windows`` ok windows: that many, spread evenly."""
+    if result.flow_px_per_s is None or result.event_i0 is None or result.event_i1 is None:
+        raise ValueError("contrast gains need the result's flow and event index ranges (event_i0/event_i1)")
+    ok = np.flatnonzero(result.ok)
+    if ok.size > max_windows:
+        ok = ok[np.unique(np.linspace(0, ok.size - 1, max_windows).round().astype(int))]
+    shape = result.sensor_size
+    idx, ratios = [], []
+    for k in ok:
+        events = source.events(int(result.event_i0[k]), int(result.event_i1[k]))
+        t0 = float(result.t0_s[k])
+        zero = warped_event_contrast(events, None, t0, shape)
+        if zero > 0:
+            idx.append(int(k))
+            ratios.append(warped_event_contrast(events, result.flow_px_per_s[k], t0, shape) / zero)
+    return np.array(idx, np.int64), np.array(ratios)
 
 
 def save_solve_figure(path: str | os.PathLike, source, result: SolveResult,
@@ -97,6 +132,7 @@ def save_solve_figure(path: str | os.PathLike, source, result: SolveResult,
         t0 = float(result.t0_s[k])
         before = warped_event_image(events, None, t0, (h, w))
         after = warped_event_image(events, result.flow_px_per_s[k], t0, (h, w))
+        contrast = [warped_event_contrast(events, f, t0, (h, w)) for f in (None, result.flow_px_per_s[k])]
         vmax = max(float(np.percentile(before[before > 0], 99)) if np.any(before > 0) else 1.0, 1e-9)
         rows, cols = _crop(events, (h, w))
         for row, (img, label) in enumerate(((before, "zero flow"), (after, "solved flow"))):
@@ -106,7 +142,8 @@ def save_solve_figure(path: str | os.PathLike, source, result: SolveResult,
             ax.set_xticks([])
             ax.set_yticks([])
             loss = result.loss_before[k] if row == 0 else result.loss_after[k]
-            ax.set_title(f"window {k}, {label}\nloss {loss:.4g}, variance {img.var():.3g}", fontsize=8)
+            gain = f" (x{contrast[1] / contrast[0]:.3f})" if row == 1 and contrast[0] > 0 else ""
+            ax.set_title(f"window {k}, {label}\nloss {loss:.4g}, contrast {contrast[row]:.3g}{gain}", fontsize=8)
         axes[1, col].set_xlabel(f"{len(events)} events, {1e3 * (result.t1_s[k] - t0):.1f} ms, "
                                 f"status {result.status[k]}", fontsize=7)
     fig.suptitle("Image of warped events: before / after the solve", fontsize=10)

@@ -300,7 +300,21 @@ def _run_solve(args) -> int:
             print("cmax: note: no windows, no figure written", file=sys.stderr)
         else:
             print(f"  figure -> {save_solve_figure(args.figure, source, result)}")
+            _print_contrast(source, result)
     return 0
+
+
+def _print_contrast(source, result) -> None:
+    """With ``--figure``: how often the solved flow sharpens each window's own events (Gaussian IWE)."""
+    from eval.figures_solve import contrast_gains
+
+    idx, ratios = contrast_gains(source, result)
+    if not idx.size:
+        return
+    n_ok = int(np.count_nonzero(result.ok))
+    of = f"{idx.size} ok windows" + (f" (spread over {n_ok})" if idx.size < n_ok else "")
+    print(f"  sharper (Gaussian IWE contrast, 1 px, up) on {int(np.count_nonzero(ratios > 1.0))} of {of}: "
+          f"median x{np.median(ratios):.3f}, min x{ratios.min():.3f}")
 
 
 # -- evaluate -------------------------------------------------------------------------------------------

@@ -14,6 +14,7 @@ __all__ = [
     "census",
     "charbonnier_smoothness",
     "event_volume",
+    "gaussian_iwe",
     "iwe_gradient_magnitude_loss",
     "iwe_variance_loss",
     "kb",
@@ -142,6 +143,22 @@ def iwe_variance_loss(x, y, tau, u, v, height: int, width: int, tau_ref: float =
     mean = sum(img[r, c] for r in range(height) for c in range(width)) / (height * width)
     var = sum((img[r, c] - mean) ** 2 for r in range(height) for c in range(width)) / (height * width)
     return -float(var)
+
+
+def gaussian_iwe(x, y, height: int, width: int, sigma: float, weight=None) -> np.ndarray:
+    """Each point a unit-integral Gaussian exp(-d^2 / 2 sigma^2) / (2 pi sigma^2), evaluated at every
+    pixel centre within ceil(3 sigma) px (per axis) of the point's nearest pixel."""
+    r = int(np.ceil(3 * sigma))
+    img = np.zeros((height, width))
+    for i in range(len(x)):
+        wi = 1.0 if weight is None else float(weight[i])
+        cx, cy = int(np.floor(x[i] + 0.5)), int(np.floor(y[i] + 0.5))
+        for row in range(height):
+            for col in range(width):
+                if abs(row - cy) <= r and abs(col - cx) <= r:
+                    d2 = (col - x[i]) ** 2 + (row - y[i]) ** 2
+                    img[row, col] += wi * np.exp(-d2 / (2 * sigma ** 2)) / (2 * np.pi * sigma ** 2)
+    return img
 
 
 def iwe_gradient_magnitude_loss(x, y, tau, u, v, height: int, width: int, tau_ref: float = 0.5,

@@ -6,9 +6,11 @@ import numpy as np
 import pytest
 
 from cmax.objectives import (
+    gaussian_iwe,
     gradient_magnitude,
     image_variance,
     iwe,
+    iwe_contrast,
     iwe_gradient_magnitude_loss,
     iwe_variance_loss,
     multi_reference_loss,
@@ -128,3 +130,51 @@ def test_true_flow_is_sharpest(seed, objective):
         du, dv = 2 * np.cos(angle), 2 * np.sin(angle)
         wrong = objective(x, y, tau, (u + du) * ones, (v + dv) * ones, (32, 32))[0]
         assert true < wrong
+
+
+@pytest.mark.parametrize("sigma", [0.6, 1.0, 1.7])
+def test_gaussian_iwe_matches_naive(sigma):
+    x, y, _, _, _, p = _window(4, 25)
+    np.testing.assert_allclose(gaussian_iwe(x, y, (H, W), sigma, weight=p),
+                               naive.gaussian_iwe(x, y, H, W, sigma, weight=p), rtol=1e-12, atol=1e-15)
+
+
+def test_gaussian_iwe_sees_no_subpixel_phase():
+    """A point's image has the same sum of squares wherever it lies within a pixel (the bilinear splat's
+    does not: 1 on a pixel centre, 4/9 between four pixels), and unit mass away from the border."""
+    sums, bilinear = [], []
+    for f in np.linspace(0.0, 1.0, 11):
+        img = gaussian_iwe(np.array([20.0 + f]), np.array([15.0 + 0.5 * f]), (32, 40))
+        sums.append((img ** 2).sum())
+        assert abs(img.sum() - 1.0) < 2e-3  # truncation 2.5-3.5 sigma from the point
+        bilinear.append((iwe(np.array([20.0 + f]), np.array([15.0 + f]), np.zeros(1), np.zeros(1), np.zeros(1),
+                             0.0, (32, 40)) ** 2).sum())
+    assert np.ptp(sums) / np.mean(sums) < 1e-3
+    assert np.ptp(bilinear) / np.mean(bilinear) > 0.5
+
+
+def test_iwe_contrast_is_highest_at_the_true_flow():
+    """Integer-coordinate events of a constant flow: the contrast of the true flow beats zero flow's (whose
+    points the bilinear splat favours: all on pixel centres) and perturbed flows'."""
+    u0, v0 = 2.6, -1.7
+    x, y, tau, _ = naive.synthetic_constant_flow(3, u0, v0, shape=(40, 48), points=30, per_point=20)
+    xi, yi = np.round(x), np.round(y)
+    shape = (40, 48)
+    n = xi.size
+
+    def c(u, v):
+        return iwe_contrast(xi, yi, tau, np.full(n, u), np.full(n, v), shape)
+
+    best = c(u0, v0)
+    assert best > 1.2 * c(0.0, 0.0)
+    for du, dv in ((0.5, 0), (-0.5, 0), (0, 0.5), (0, -0.5)):
+        assert best > c(u0 + du, v0 + dv)
+
+
+def test_gaussian_iwe_bad_input():
+    with pytest.raises(ValueError, match="sigma"):
+        gaussian_iwe(np.zeros(2), np.zeros(2), (4, 4), sigma=0.0)
+    with pytest.raises(ValueError, match="finite"):
+        gaussian_iwe(np.array([np.nan]), np.zeros(1), (4, 4))
+    with pytest.raises(ValueError, match="one length"):
+        gaussian_iwe(np.zeros(2), np.zeros(3), (4, 4))

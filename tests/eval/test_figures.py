@@ -159,3 +159,21 @@ def test_bad_shapes(tmp_path):
     with pytest.raises(FigureError, match="t_s"):
         save_trajectory_figure(tmp_path / "x.png", np.zeros((3, 3)), np.zeros((3, 3)), t_s=[1, 2])
     assert not list(tmp_path.iterdir())  # nothing written
+
+
+def test_warped_event_contrast_rises_at_the_true_flow():
+    """Integer-pixel events of points moving at (40, -25) px/s: the flow puts them back on their points, so
+    the Gaussian IWE's contrast rises; the bilinear image of the same moved points keeps every event."""
+    from eval.figures_solve import warped_event_contrast, warped_event_image
+
+    rng = np.random.default_rng(2)
+    px, py = rng.uniform(6, W - 7, 8), rng.uniform(6, H - 7, 8)
+    t = np.sort(rng.uniform(0.0, 0.1, 200))
+    k = rng.integers(0, 8, t.size)
+    x, y = np.round(px[k] + 40.0 * t), np.round(py[k] - 25.0 * t)
+    events = from_arrays(x, y, t, np.ones(t.size), (H, W))
+    flow = np.stack([np.full((H, W), 40.0), np.full((H, W), -25.0)])
+    zero = warped_event_contrast(events, None, 0.0, (H, W))
+    assert warped_event_contrast(events, flow, 0.0, (H, W)) > 1.25 * zero  # measured 1.40x
+    assert warped_event_contrast(events, -flow, 0.0, (H, W)) < zero
+    np.testing.assert_allclose(warped_event_image(events, flow, 0.0, (H, W)).sum(), t.size)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -147,6 +148,7 @@ def test_solve_npz_by_time_with_figure(tmp_path, capsys):
     assert r.attrs["solver"]["patch_size"] == 16 and r.attrs["source_file"] == str(npz.resolve())
     assert "3 windows" in stdout and "ok 3, flagged 0" in stdout and "mean loss reduction" in stdout
     assert fig.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert re.search(r"sharper \(Gaussian IWE contrast, 1 px, up\) on [0-3] of 3 ok windows: median x\d", stdout)
     # again: refused, then resumed without solving anything
     rc, _, err = _run(capsys, npz, "--out", out, "--window-ms", 30)
     assert rc == 2 and "exists; use resume" in err
@@ -278,12 +280,14 @@ def test_smoke_real_davis346_sample(tmp_path, capsys):
 
 def test_real_recording_every_window_with_min_window_events(tmp_path, capsys):
     """The bundled recording, every 30 ms window solved on the 2,000 events centred on it (the demo's
-    settings): on each window's own events the flow lowers the loss and (Gaussian-smoothed, 1 px) the
-    image of warped events keeps or gains contrast."""
+    settings): on each window's own events the flow lowers the loss and sharpens the image of warped
+    events (the contrast of its Gaussian IWE, sigma 1 px); the Gaussian-smoothed bilinear image, which
+    favours zero flow's integer coordinates, keeps or gains contrast."""
     from scipy.ndimage import gaussian_filter
 
     from cmax.events import load_npz
     from cmax.loss_kernels import TimestampLoss, splat
+    from cmax.objectives import iwe_contrast
 
     data = ROOT / "tests" / "data" / "davis346_sample.npz"
     out = tmp_path / "real.h5"
@@ -295,7 +299,7 @@ def test_real_recording_every_window_with_min_window_events(tmp_path, capsys):
     events = load_npz(data, sensor_size=(260, 346))
     h, w, m = 260, 346, 48
     loss = TimestampLoss((h + 2 * m, w + 2 * m), (0.0, 1.0), 0.05, normalize=False)
-    gains, ratios = [], []
+    gains, ratios, sharper = [], [], []
     for k in range(len(r)):
         t0, t1 = float(r.t0_s[k]), float(r.t1_s[k])
         e = events.slice_time(t0, t1)
@@ -313,8 +317,11 @@ def test_real_recording_every_window_with_min_window_events(tmp_path, capsys):
         before = gaussian_filter(splat(x, y, (h, w), one)[0], 1.0).var()
         after = gaussian_filter(splat(x + (0.5 - tau) * u, y + (0.5 - tau) * v, (h, w), one)[0], 1.0).var()
         ratios.append(after / before)
-    # measured (2026-12-13): loss lower on all 79 windows, by 7.9 % or more (mean 13.7 %); contrast higher on
-    # 77, the other two at 0.996 of zero flow's. Without --min-window-events: loss lower on 76 (three
-    # windows of about 940 events reported as no motion), contrast higher on 70, down to 0.984.
+        sharper.append(iwe_contrast(x, y, tau, u, v, (h, w)) / iwe_contrast(x, y, tau, zero, zero, (h, w)))
+    # measured (2026-12-13): loss lower on all 79 windows, by 7.9 % or more (mean 13.7 %); Gaussian IWE
+    # contrast higher on all 79, by 2.5 % or more (mean 5.8 %); smoothed bilinear contrast higher on 77, the
+    # other two at 0.996 of zero flow's. Without --min-window-events: loss lower on 76 (three windows of
+    # about 940 events reported as no motion), smoothed bilinear contrast higher on 70, down to 0.984.
     assert min(gains) > 0.05
+    assert min(sharper) > 1.01
     assert min(ratios) > 0.99 and np.mean(np.array(ratios) > 1.0) > 0.95
