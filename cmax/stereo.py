@@ -10,8 +10,10 @@ disparity ``d = fx b rho``. Two ways to make depth and speed metric (``depth_met
 start (the right events by the flow at their own pixel: the same rigid motion seen from 10 cm away;
 the small ``w x b`` and disparity terms of the right flow are neglected), splatted per polarity
 (:func:`cmax.loss_kernels.splat`) and blurred by ``blur_px``; the two sharp images are matched
-(:func:`cmax.stereo_matching.match_disparity`: windowed NCC, shiftable windows, sub-pixel parabola).
-Matched pixels give ``rho = d / (fx b)``; the others take the nearest matched pixel's disparity.
+(:func:`cmax.stereo_matching.match_disparity`: windowed NCC, shiftable windows, sub-pixel parabola,
+left-right consistency check). Matched pixels give ``rho = d / (fx b)``; the others take, along their
+row, the farther of the nearest matches on either side (``depth_fill="background"``; rows without a
+match: the nearest match).
 The depth does not depend on the monocular depth at all (whose shape follows the monocular
 direction's error). With the depth known, the rigid flow ``Bu w + rho Au v`` is linear in ``(w, v)``:
 starting from the monocular ``w`` and ``v = speed v_1`` (speed: the median over the matched event
@@ -36,7 +38,10 @@ event-weighted median over the refined patches of ``k / factor``. Flagged ``ster
 the correlation peak is at the edge of the speed grid or not above the zero-disparity correlation.
 
 Measured on the simulator's stereo sequences (``python benchmarks/stereo_depth.py``, 2 s of
-``indoor_flying`` and ``outdoor_driving``, seeds 1 / 2, 16 windows each), ``"scale"`` -> ``"matching"``:
+``indoor_flying`` and ``outdoor_driving``, seeds 1 / 2, 16 windows each). With the left-right check
+and the background fill (the defaults; ``benchmarks/README.md``): depth error at 10 m indoor dt = 4
+0.390 / 0.400 m, indoor dt = 1 0.567 / 0.387 m, driving dt = 1 0.650 / 0.831 m; ARPE 20.8 / 4.1, 70.2 /
+18.1, 11.5 / 11.5 deg. Before them, ``"scale"`` -> ``"matching"``:
 mean depth error at 10 m indoor dt = 4 3.36 -> 0.40 m / 2.03 -> 0.43 m (single windows of the old
 method were 38 and 19 m off), indoor dt = 1 0.91 -> 0.55 m / 1.74 -> 0.40 m, driving dt = 1 1.10 ->
 0.65 m / 1.91 -> 0.89 m (mean GT depths 3.9-4.1 m indoors, 6.7 m driving); ARPE (the refined motion)
@@ -65,12 +70,16 @@ from .loss_kernels import sample, splat
 from .motion_models import rotation_basis, translation_basis
 from .patch_flow import _blas_controller
 from .patch_model import PatchGrid
-from .stereo_matching import fill_nearest, match_disparity
+from .stereo_matching import fill_background, fill_nearest, match_disparity
 
-__all__ = ["DEPTH_METHODS", "DEFAULT_SPEEDS_M_PER_S", "StereoEgomotionSolver"]
+__all__ = ["DEPTH_FILLS", "DEPTH_METHODS", "DEFAULT_SPEEDS_M_PER_S", "StereoEgomotionSolver"]
 
 #: The ways to make the monocular solve metric (see the module docstring).
 DEPTH_METHODS = ("matching", "scale")
+
+#: How ``"matching"`` fills the pixels without a match: along the row from the farther side, or from the
+#: nearest match in any direction.
+DEPTH_FILLS = ("background", "nearest")
 
 #: Candidate camera speeds of the scale search: 1 cm/s to 30 m/s, 97 steps (about 8.7 % apart).
 DEFAULT_SPEEDS_M_PER_S = np.geomspace(0.01, 30.0, 97)
@@ -97,10 +106,14 @@ class StereoEgomotionSolver:
         blur_px: Gaussian blur of the compared images.
         patch_px: patches of the per-patch depth refinement (``"scale"``).
         depth_method: ``"matching"`` (default) or ``"scale"`` (module docstring).
-        max_disparity_px, match_radius, match_shift_window, match_min_ncc: the matching's disparity range
-            (px; default 48, at most the image width less one: 48 px is 0.47 m at 226 px x 10 cm, MVSEC),
-            window radius, shiftable-window size and matching threshold
-            (:func:`cmax.stereo_matching.match_disparity`); min_matched_fraction: the share of the left
+        max_disparity_px, match_radius, match_shift_window, match_min_ncc, match_lr_tolerance_px: the
+            matching's disparity range (px; default 48, at most the image width less one: 48 px is 0.47 m
+            at 226 px x 10 cm, MVSEC), window radius, shiftable-window size, matching threshold and
+            left-right consistency tolerance (px; None: no check)
+            (:func:`cmax.stereo_matching.match_disparity`); depth_fill: ``"background"`` (default:
+            :func:`cmax.stereo_matching.fill_background`, then the nearest match for rows without one) or
+            ``"nearest"`` (:func:`cmax.stereo_matching.fill_nearest` only), the pixels without a match;
+            min_matched_fraction: the share of the left
             event pixels that must be matched, and min_median_ncc the median correlation over them
             (else ``stereo_ambiguous``). Measured: the simulator's stereo windows match 93-99.6 % of
             their event pixels at median correlations 0.93-0.985; a right window of another texture
@@ -118,6 +131,7 @@ class StereoEgomotionSolver:
                  config: EgomotionConfig | None = None, speeds_m_per_s=None, blur_px: float = 1.0,
                  patch_px: int = 32, depth_method: str = "matching", max_disparity_px: int | None = None,
                  match_radius: int = 11, match_shift_window: int = 11, match_min_ncc: float = 0.5,
+                 match_lr_tolerance_px: float | None = 1.0, depth_fill: str = "background",
                  min_matched_fraction: float = 0.2, min_median_ncc: float = 0.7, refine_motion: bool = True,
                  refine_max_events: int = 30000, refine_max_iter: int = 60,
                  refine_max_loss_increase: float = 0.01) -> None:
@@ -160,6 +174,12 @@ class StereoEgomotionSolver:
         self.match_radius = int(match_radius)
         self.match_shift_window = int(match_shift_window)
         self.match_min_ncc = float(match_min_ncc)
+        if match_lr_tolerance_px is not None and not match_lr_tolerance_px >= 0:
+            raise ValueError(f"match_lr_tolerance_px must be >= 0 or None, got {match_lr_tolerance_px}")
+        self.match_lr_tolerance_px = None if match_lr_tolerance_px is None else float(match_lr_tolerance_px)
+        if depth_fill not in DEPTH_FILLS:
+            raise ValueError(f"unknown depth_fill {depth_fill!r}; use one of {DEPTH_FILLS}")
+        self.depth_fill = depth_fill
         self.min_matched_fraction = float(min_matched_fraction)
         self.min_median_ncc = float(min_median_ncc)
         if int(refine_max_events) < 1 or int(refine_max_iter) < 1:
@@ -177,6 +197,9 @@ class StereoEgomotionSolver:
         if self.depth_method == "matching":
             out.update(max_disparity_px=self.max_disparity_px, match_radius=self.match_radius,
                        match_shift_window=self.match_shift_window, match_min_ncc=self.match_min_ncc,
+                       match_lr_tolerance_px=("none" if self.match_lr_tolerance_px is None
+                                              else self.match_lr_tolerance_px),
+                       depth_fill=self.depth_fill,
                        min_matched_fraction=self.min_matched_fraction, min_median_ncc=self.min_median_ncc,
                        refine_motion=self.refine_motion, refine_max_events=self.refine_max_events,
                        refine_max_iter=self.refine_max_iter, refine_max_loss_increase=self.refine_max_loss_increase)
@@ -272,7 +295,7 @@ class StereoEgomotionSolver:
         fb = self.left.fx * self.right.baseline_m
         disparity, peak = match_disparity(self._image(lx - shift, ly, lpol), self._image(rx, ry, rpol),
                                           self.max_disparity_px, self.match_radius, self.match_shift_window,
-                                          self.match_min_ncc)
+                                          self.match_min_ncc, self.match_lr_tolerance_px)
         ix = np.clip(np.round(x0).astype(np.int64), 0, w - 1)
         iy = np.clip(np.round(y0).astype(np.int64), 0, h - 1)
         pixels = np.zeros((h, w), bool)
@@ -285,7 +308,10 @@ class StereoEgomotionSolver:
         if fraction < self.min_matched_fraction or not convincing:
             return replace(mono, status="stereo_ambiguous", seconds=time.perf_counter() - start,
                            extras={**mono.extras, **extras})
-        inverse_depth = fill_nearest(np.where(matched, disparity, np.nan)) / fb
+        known = np.where(matched, disparity, np.nan)
+        if self.depth_fill == "background":
+            known = fill_background(known)
+        inverse_depth = fill_nearest(known) / fb
         rho1 = mono.inverse_depth.astype(np.float64)
         ratio = rho1[matched] / (disparity[matched] / fb)
         ratio = ratio[np.isfinite(ratio) & (ratio > 0)]

@@ -16,9 +16,17 @@ any window within ``shift_window // 2`` pixels of it (a maximum filter of each c
 pixel next to an edge can take a window lying on its own side (Bobick and Intille, IJCV 1999, the
 idea only). The best integer disparity is refined by a parabola through its two neighbours' costs.
 
-A pixel is *matched* where the best correlation is at least ``min_ncc`` and the best disparity is not
-at either end of the range (a peak at the end is not a peak). Measured on the simulator's stereo
-sequences (``benchmarks/stereo_depth.py``): see :class:`cmax.stereo.StereoEgomotionSolver`.
+A pixel is *matched* where the best correlation is at least ``min_ncc``, the best disparity is not
+at either end of the range (a peak at the end is not a peak) and, with ``lr_tolerance`` (a left-right
+consistency check), the right image's own best match there points back: the right pixel ``x - d``
+takes its disparity ``d_r`` from the same cost volume (``NCC_d`` of the right pixel ``x'`` is that of
+the left pixel ``x' + d``: the same two windows), and ``|d_r - d| <= lr_tolerance``. Background seen by
+the left camera only (left of a near object) and background pixels that a window straddling the
+object's edge gave the object's disparity fail it. :func:`fill_background` then fills them along
+their row from the farther (smaller) of the nearest kept disparities on either side: what the left
+camera sees next to a near object and the right one does not is farther than the object.
+Measured on the simulator's stereo sequences (``benchmarks/stereo_depth.py``): see
+:class:`cmax.stereo.StereoEgomotionSolver`.
 """
 
 from __future__ import annotations
@@ -29,7 +37,7 @@ from scipy.ndimage import distance_transform_edt, maximum_filter
 
 from . import _numba_setup  # noqa: F401  (threading layer before any kernel compiles)
 
-__all__ = ["fill_nearest", "match_disparity", "ncc_cost_volume"]
+__all__ = ["fill_background", "fill_nearest", "match_disparity", "ncc_cost_volume"]
 
 
 @njit(cache=True)
@@ -123,19 +131,10 @@ def ncc_cost_volume(left, right, max_disparity: int, radius: int) -> np.ndarray:
     return out
 
 
-def match_disparity(left, right, max_disparity: int = 48, radius: int = 11, shift_window: int = 11,
-                    min_ncc: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
-    """Disparity (H, W) float64 (px, NaN where not matched) and the best correlation (H, W).
-
-    ``left``, ``right``: images (H, W) or (C, H, W) of a rectified pair; the left pixel ``x`` is matched
-    with the right pixel ``x - d``, ``0 < d < max_disparity``. See the module docstring for the cost,
-    ``shift_window`` (1: off) and the matching test.
-    """
-    if int(shift_window) < 1:
-        raise ValueError(f"shift_window must be >= 1, got {shift_window}")
-    cost = ncc_cost_volume(left, right, max_disparity, radius)
-    if shift_window > 1:
-        cost = maximum_filter(cost, size=(1, int(shift_window), int(shift_window)), mode="nearest")
+def _best(cost: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per pixel of a (D, H, W) correlation volume: the sub-pixel best disparity (parabola through the
+    best integer disparity and its neighbours), its correlation, and whether the best is an interior
+    disparity."""
     nd = cost.shape[0]
     j = np.argmax(cost, axis=0)
     peak = np.take_along_axis(cost, j[None], 0)[0]
@@ -145,9 +144,75 @@ def match_disparity(left, right, max_disparity: int = 48, radius: int = 11, shif
     curv = lo - 2.0 * peak + hi
     with np.errstate(divide="ignore", invalid="ignore"):
         offset = np.where(inner & (curv < 0), 0.5 * (lo - hi) / np.where(curv < 0, curv, -1.0), 0.0)
-    disparity = j + np.clip(offset, -0.5, 0.5)
+    return j + np.clip(offset, -0.5, 0.5), peak, inner
+
+
+def _right_view(cost: np.ndarray) -> np.ndarray:
+    """The cost volume seen from the right image: ``out[d, y, x'] = cost[d, y, x' + d]`` (-1 where
+    ``x' + d`` leaves the image)."""
+    nd, _, w = cost.shape
+    out = np.full_like(cost, -1.0)
+    for d in range(nd):
+        out[d, :, : w - d] = cost[d, :, d:]
+    return out
+
+
+def match_disparity(left, right, max_disparity: int = 48, radius: int = 11, shift_window: int = 11,
+                    min_ncc: float = 0.5, lr_tolerance: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Disparity (H, W) float64 (px, NaN where not matched) and the best correlation (H, W).
+
+    ``left``, ``right``: images (H, W) or (C, H, W) of a rectified pair; the left pixel ``x`` is matched
+    with the right pixel ``x - d``, ``0 < d < max_disparity``. See the module docstring for the cost,
+    ``shift_window`` (1: off), the matching test and ``lr_tolerance`` (px; None: no left-right check).
+    """
+    if int(shift_window) < 1:
+        raise ValueError(f"shift_window must be >= 1, got {shift_window}")
+    if lr_tolerance is not None and not lr_tolerance >= 0:
+        raise ValueError(f"lr_tolerance must be >= 0 px or None, got {lr_tolerance}")
+    cost = ncc_cost_volume(left, right, max_disparity, radius)
+    if shift_window > 1:
+        cost = maximum_filter(cost, size=(1, int(shift_window), int(shift_window)), mode="nearest")
+    disparity, peak, inner = _best(cost)
     matched = inner & (peak >= float(min_ncc))
+    if lr_tolerance is not None:
+        back, back_peak, back_inner = _best(_right_view(cost))
+        back = np.where(back_inner & (back_peak >= float(min_ncc)), back, np.nan)
+        h, w = disparity.shape
+        col = np.clip(np.rint(np.arange(w)[None, :] - disparity).astype(np.int64), 0, w - 1)
+        with np.errstate(invalid="ignore"):
+            matched &= np.abs(back[np.arange(h)[:, None], col] - disparity) <= float(lr_tolerance)
     return np.where(matched, disparity, np.nan), peak
+
+
+@njit(cache=True)
+def _fill_rows_kernel(values, out):
+    h, w = values.shape
+    for i in range(h):
+        last = np.nan  # the nearest finite value on the left
+        for j in range(w):
+            v = values[i, j]
+            if np.isfinite(v):
+                last = v
+            out[i, j] = last
+        nxt = np.nan  # the nearest finite value on the right
+        for j in range(w - 1, -1, -1):
+            v = values[i, j]
+            if np.isfinite(v):
+                nxt = v
+            elif np.isfinite(nxt) and not (out[i, j] <= nxt):
+                out[i, j] = nxt
+
+
+def fill_background(values: np.ndarray) -> np.ndarray:
+    """``values`` (H, W) disparities with each NaN replaced by the smaller (farther) of the nearest
+    finite values on its left and on its right in the same row (the one there is, at a row's ends).
+    Rows without a finite value stay NaN (:func:`fill_nearest` fills them)."""
+    values = np.asarray(values, dtype=np.float64)
+    if values.ndim != 2:
+        raise ValueError(f"values must be (H, W), got shape {values.shape}")
+    out = np.empty_like(values)
+    _fill_rows_kernel(np.ascontiguousarray(values), out)
+    return out
 
 
 def fill_nearest(values: np.ndarray) -> np.ndarray:

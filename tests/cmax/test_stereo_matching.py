@@ -5,7 +5,7 @@ import pytest
 from scipy.ndimage import gaussian_filter
 
 from cmax.loss_kernels import splat
-from cmax.stereo_matching import fill_nearest, match_disparity, ncc_cost_volume
+from cmax.stereo_matching import fill_background, fill_nearest, match_disparity, ncc_cost_volume
 from tests import naive
 
 
@@ -87,3 +87,62 @@ def test_fill_nearest():
     assert f[0, 1] == 1.0 and f[2, 3] == 5.0 and f[0, 0] == 1.0 and np.all(np.isfinite(f))
     with pytest.raises(ValueError, match="no finite"):
         fill_nearest(np.full((2, 2), np.nan))
+
+
+def _occluding_box(seed=1, n=5000, shape=(90, 160)):
+    """A near box (12 px of disparity, left x in [60, 110)) over a far wall (3 px), with occlusion: the
+    wall dots that the box hides from the right camera are not in the right image."""
+    rng = np.random.default_rng(seed)
+    h, w = shape
+    x, y = rng.uniform(0, w - 1, n), rng.uniform(0, h - 1, n)
+    p = rng.integers(0, 2, n)
+    rows = abs(y - 45) < 30
+    on_box = rows & (x >= 60) & (x < 110)
+    d = np.where(on_box, 12.0, 3.0)
+    xr = x - d
+    hidden = ~on_box & rows & (xr >= 60 - 12.0) & (xr < 110 - 12.0)
+    left = gaussian_filter(splat(x, y, shape, p, num_channels=2), (0, 1, 1))
+    right = gaussian_filter(splat(xr[~hidden], y[~hidden], shape, p[~hidden], num_channels=2), (0, 1, 1))
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    truth = np.where((abs(yy - 45) < 30) & (xx >= 60) & (xx < 110), 12.0, 3.0)
+    return left, right, truth, (abs(yy - 45) < 25) & (xx >= 40) & (xx < 60)
+
+
+def test_left_right_check_and_background_fill_at_an_occluding_edge():
+    """Left of the box the wall is seen by the left camera only (9 px wide), and windows reaching the box
+    give it the box's disparity: the left-right check rejects them, and filling along the row from the
+    farther side gives them the wall's."""
+    left, right, truth, band = _occluding_box()
+    kw = dict(max_disparity=24, radius=6, shift_window=7)
+    plain, _ = match_disparity(left, right, **kw)
+    checked, _ = match_disparity(left, right, lr_tolerance=1.0, **kw)
+    assert np.isfinite(checked).sum() < np.isfinite(plain).sum()
+    assert np.isnan(checked[band]).mean() > np.isnan(plain[band]).mean() + 0.2
+    err_plain = np.abs(fill_nearest(plain) - truth)[band].mean()
+    err_checked = np.abs(fill_nearest(fill_background(checked)) - truth)[band].mean()
+    assert err_checked < 0.5 * err_plain, (err_plain, err_checked)  # measured 1.28 -> 0.09 px (1.31 nearest fill)
+    # away from the edge the check keeps the matches
+    inner = (abs(np.mgrid[0:90, 0:160][0] - 45) < 20) & (np.mgrid[0:90, 0:160][1] >= 75) & \
+        (np.mgrid[0:90, 0:160][1] < 100)
+    assert np.isfinite(checked[inner]).mean() > 0.95
+    with pytest.raises(ValueError, match="lr_tolerance"):
+        match_disparity(left, right, lr_tolerance=-1.0, **kw)
+
+
+def test_fill_background_matches_a_row_by_row_loop():
+    rng = np.random.default_rng(5)
+    v = rng.uniform(1, 20, (7, 30))
+    v[rng.random(v.shape) < 0.6] = np.nan
+    v[3] = np.nan  # a row with nothing stays NaN
+    got = fill_background(v)
+    for i in range(v.shape[0]):
+        for j in range(v.shape[1]):
+            if np.isfinite(v[i, j]):
+                assert got[i, j] == v[i, j]
+                continue
+            lefts = [v[i, k] for k in range(j - 1, -1, -1) if np.isfinite(v[i, k])][:1]
+            rights = [v[i, k] for k in range(j + 1, v.shape[1]) if np.isfinite(v[i, k])][:1]
+            want = min(lefts + rights) if lefts + rights else np.nan
+            assert got[i, j] == want or (np.isnan(want) and np.isnan(got[i, j]))
+    with pytest.raises(ValueError, match="H, W"):
+        fill_background(np.zeros(3))
