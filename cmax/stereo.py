@@ -10,8 +10,8 @@ disparity ``d = fx b rho``. Two ways to make depth and speed metric (``depth_met
 start (the right events by the flow at their own pixel: the same rigid motion seen from 10 cm away;
 the small ``w x b`` and disparity terms of the right flow are neglected), splatted per polarity
 (:func:`cmax.loss_kernels.splat`) and blurred by ``blur_px``; the two sharp images are matched
-(:func:`cmax.stereo_matching.match_disparity`: windowed NCC, shiftable windows, sub-pixel parabola,
-left-right consistency check). Matched pixels give ``rho = d / (fx b)``; the others take, along their
+(:func:`cmax.stereo_matching.match_disparity`: windowed NCC, shiftable windows of 11 and 17 px that
+must agree, sub-pixel parabola, left-right consistency check). Matched pixels give ``rho = d / (fx b)``; the others take, along their
 row, the farther of the nearest matches on either side (``depth_fill="background"``; rows without a
 match: the nearest match).
 The depth does not depend on the monocular depth at all (whose shape follows the monocular
@@ -38,10 +38,10 @@ event-weighted median over the refined patches of ``k / factor``. Flagged ``ster
 the correlation peak is at the edge of the speed grid or not above the zero-disparity correlation.
 
 Measured on the simulator's stereo sequences (``python benchmarks/stereo_depth.py``, 2 s of
-``indoor_flying`` and ``outdoor_driving``, seeds 1 / 2, 16 windows each). With the left-right check
-and the background fill (the defaults; ``benchmarks/README.md``): depth error at 10 m indoor dt = 4
-0.390 / 0.400 m, indoor dt = 1 0.567 / 0.387 m, driving dt = 1 0.650 / 0.831 m; ARPE 20.8 / 4.1, 70.2 /
-18.1, 11.5 / 11.5 deg. Before them, ``"scale"`` -> ``"matching"``:
+``indoor_flying`` and ``outdoor_driving``, seeds 1 / 2, 16 windows each). With the left-right check,
+the two shift windows and the background fill (the defaults; ``benchmarks/README.md``): depth error
+at 10 m indoor dt = 4 0.380 / 0.361 m, indoor dt = 1 0.571 / 0.366 m, driving dt = 1 0.653 / 0.820 m;
+ARPE 22.9 / 5.1, 69.6 / 17.4, 10.1 / 11.3 deg. Before them, ``"scale"`` -> ``"matching"``:
 mean depth error at 10 m indoor dt = 4 3.36 -> 0.40 m / 2.03 -> 0.43 m (single windows of the old
 method were 38 and 19 m off), indoor dt = 1 0.91 -> 0.55 m / 1.74 -> 0.40 m, driving dt = 1 1.10 ->
 0.65 m / 1.91 -> 0.89 m (mean GT depths 3.9-4.1 m indoors, 6.7 m driving); ARPE (the refined motion)
@@ -108,7 +108,8 @@ class StereoEgomotionSolver:
         depth_method: ``"matching"`` (default) or ``"scale"`` (module docstring).
         max_disparity_px, match_radius, match_shift_window, match_min_ncc, match_lr_tolerance_px: the
             matching's disparity range (px; default 48, at most the image width less one: 48 px is 0.47 m
-            at 226 px x 10 cm, MVSEC), window radius, shiftable-window size, matching threshold and
+            at 226 px x 10 cm, MVSEC), window radius, shiftable-window sizes (the first gives the
+            disparity; matches must agree within 1 px with the others'), matching threshold and
             left-right consistency tolerance (px; None: no check)
             (:func:`cmax.stereo_matching.match_disparity`); depth_fill: ``"background"`` (default:
             :func:`cmax.stereo_matching.fill_background`, then the nearest match for rows without one) or
@@ -130,7 +131,7 @@ class StereoEgomotionSolver:
     def __init__(self, left: PinholeCamera, right: PinholeCamera, right_source=None,
                  config: EgomotionConfig | None = None, speeds_m_per_s=None, blur_px: float = 1.0,
                  patch_px: int = 32, depth_method: str = "matching", max_disparity_px: int | None = None,
-                 match_radius: int = 11, match_shift_window: int = 11, match_min_ncc: float = 0.5,
+                 match_radius: int = 11, match_shift_window: int | tuple = (11, 17), match_min_ncc: float = 0.5,
                  match_lr_tolerance_px: float | None = 1.0, depth_fill: str = "background",
                  min_matched_fraction: float = 0.2, min_median_ncc: float = 0.7, refine_motion: bool = True,
                  refine_max_events: int = 30000, refine_max_iter: int = 60,
@@ -165,14 +166,15 @@ class StereoEgomotionSolver:
             max_disparity_px = min(48, width - 1)
         if not 2 <= int(max_disparity_px) < width:
             raise ValueError(f"max_disparity_px must be in [2, {width}) (the image width), got {max_disparity_px}")
-        if int(match_radius) < 1 or int(match_shift_window) < 1:
-            raise ValueError("match_radius and match_shift_window must be >= 1")
+        shift = match_shift_window if isinstance(match_shift_window, (tuple, list)) else (match_shift_window,)
+        if int(match_radius) < 1 or not shift or min(int(k) for k in shift) < 1:
+            raise ValueError("match_radius and match_shift_window (each size) must be >= 1")
         if not (-1.0 <= match_min_ncc <= 1.0 and -1.0 <= min_median_ncc <= 1.0 and 0.0 <= min_matched_fraction <= 1.0):
             raise ValueError("match_min_ncc and min_median_ncc must be in [-1, 1], min_matched_fraction in [0, 1]")
         self.depth_method = depth_method
         self.max_disparity_px = int(max_disparity_px)
         self.match_radius = int(match_radius)
-        self.match_shift_window = int(match_shift_window)
+        self.match_shift_window = tuple(int(k) for k in shift)
         self.match_min_ncc = float(match_min_ncc)
         if match_lr_tolerance_px is not None and not match_lr_tolerance_px >= 0:
             raise ValueError(f"match_lr_tolerance_px must be >= 0 or None, got {match_lr_tolerance_px}")
@@ -196,7 +198,7 @@ class StereoEgomotionSolver:
         out = {"depth_method": self.depth_method, "blur_px": self.blur_px}
         if self.depth_method == "matching":
             out.update(max_disparity_px=self.max_disparity_px, match_radius=self.match_radius,
-                       match_shift_window=self.match_shift_window, match_min_ncc=self.match_min_ncc,
+                       match_shift_window=list(self.match_shift_window), match_min_ncc=self.match_min_ncc,
                        match_lr_tolerance_px=("none" if self.match_lr_tolerance_px is None
                                               else self.match_lr_tolerance_px),
                        depth_fill=self.depth_fill,

@@ -24,7 +24,9 @@ the left pixel ``x' + d``: the same two windows), and ``|d_r - d| <= lr_toleranc
 the left camera only (left of a near object) and background pixels that a window straddling the
 object's edge gave the object's disparity fail it. :func:`fill_background` then fills them along
 their row from the farther (smaller) of the nearest kept disparities on either side: what the left
-camera sees next to a near object and the right one does not is farther than the object.
+camera sees next to a near object and the right one does not is farther than the object. With
+several shift-window sizes, a match must also come out the same (within ``agree_tolerance``) with
+each: next to an edge the larger shift reaches a window on the pixel's own side.
 Measured on the simulator's stereo sequences (``benchmarks/stereo_depth.py``): see
 :class:`cmax.stereo.StereoEgomotionSolver`.
 """
@@ -157,30 +159,48 @@ def _right_view(cost: np.ndarray) -> np.ndarray:
     return out
 
 
-def match_disparity(left, right, max_disparity: int = 48, radius: int = 11, shift_window: int = 11,
-                    min_ncc: float = 0.5, lr_tolerance: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+def _match_one(cost: np.ndarray, shift_window: int, min_ncc: float, lr_tolerance: float | None):
+    """(disparity, matched, peak) of one shiftable-window size on the NCC volume ``cost``."""
+    if shift_window > 1:
+        cost = maximum_filter(cost, size=(1, shift_window, shift_window), mode="nearest")
+    disparity, peak, inner = _best(cost)
+    matched = inner & (peak >= min_ncc)
+    if lr_tolerance is not None:
+        back, back_peak, back_inner = _best(_right_view(cost))
+        back = np.where(back_inner & (back_peak >= min_ncc), back, np.nan)
+        h, w = disparity.shape
+        col = np.clip(np.rint(np.arange(w)[None, :] - disparity).astype(np.int64), 0, w - 1)
+        with np.errstate(invalid="ignore"):
+            matched &= np.abs(back[np.arange(h)[:, None], col] - disparity) <= lr_tolerance
+    return disparity, matched, peak
+
+
+def match_disparity(left, right, max_disparity: int = 48, radius: int = 11, shift_window: int | tuple = 11,
+                    min_ncc: float = 0.5, lr_tolerance: float | None = None,
+                    agree_tolerance: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """Disparity (H, W) float64 (px, NaN where not matched) and the best correlation (H, W).
 
     ``left``, ``right``: images (H, W) or (C, H, W) of a rectified pair; the left pixel ``x`` is matched
     with the right pixel ``x - d``, ``0 < d < max_disparity``. See the module docstring for the cost,
     ``shift_window`` (1: off), the matching test and ``lr_tolerance`` (px; None: no left-right check).
+    Several shift windows (a tuple): the disparity and correlation are the first's, and a pixel is
+    matched only where it is matched with every size and their disparities agree within
+    ``agree_tolerance`` px (a match that depends on which nearby window is taken, as beside a near
+    object's edge, is rejected).
     """
-    if int(shift_window) < 1:
-        raise ValueError(f"shift_window must be >= 1, got {shift_window}")
+    sizes = tuple(int(k) for k in (shift_window if isinstance(shift_window, (tuple, list)) else (shift_window,)))
+    if not sizes or min(sizes) < 1:
+        raise ValueError(f"shift_window must be >= 1 (or a tuple of such), got {shift_window}")
     if lr_tolerance is not None and not lr_tolerance >= 0:
         raise ValueError(f"lr_tolerance must be >= 0 px or None, got {lr_tolerance}")
+    if not agree_tolerance >= 0:
+        raise ValueError(f"agree_tolerance must be >= 0 px, got {agree_tolerance}")
+    lr = None if lr_tolerance is None else float(lr_tolerance)
     cost = ncc_cost_volume(left, right, max_disparity, radius)
-    if shift_window > 1:
-        cost = maximum_filter(cost, size=(1, int(shift_window), int(shift_window)), mode="nearest")
-    disparity, peak, inner = _best(cost)
-    matched = inner & (peak >= float(min_ncc))
-    if lr_tolerance is not None:
-        back, back_peak, back_inner = _best(_right_view(cost))
-        back = np.where(back_inner & (back_peak >= float(min_ncc)), back, np.nan)
-        h, w = disparity.shape
-        col = np.clip(np.rint(np.arange(w)[None, :] - disparity).astype(np.int64), 0, w - 1)
-        with np.errstate(invalid="ignore"):
-            matched &= np.abs(back[np.arange(h)[:, None], col] - disparity) <= float(lr_tolerance)
+    disparity, matched, peak = _match_one(cost, sizes[0], float(min_ncc), lr)
+    for size in sizes[1:]:
+        other, other_matched, _ = _match_one(cost, size, float(min_ncc), lr)
+        matched &= other_matched & (np.abs(other - disparity) <= float(agree_tolerance))
     return np.where(matched, disparity, np.nan), peak
 
 

@@ -146,3 +146,23 @@ def test_fill_background_matches_a_row_by_row_loop():
             assert got[i, j] == want or (np.isnan(want) and np.isnan(got[i, j]))
     with pytest.raises(ValueError, match="H, W"):
         fill_background(np.zeros(3))
+
+
+def test_shift_windows_must_agree():
+    """Several shift-window sizes: a match must come out the same with each; the kept set is a subset of the
+    first size's, the disparity is the first size's where kept, and the filled map is closer to the truth."""
+    left, right, truth, _ = _occluding_box()
+    kw = dict(max_disparity=24, radius=6, lr_tolerance=1.0)
+    one, peak_one = match_disparity(left, right, shift_window=7, **kw)
+    two, peak_two = match_disparity(left, right, shift_window=(7, 13), **kw)
+    assert np.all(np.isfinite(one)[np.isfinite(two)]) and np.isfinite(two).sum() < np.isfinite(one).sum()
+    kept = np.isfinite(two)
+    np.testing.assert_array_equal(two[kept], one[kept])
+    np.testing.assert_array_equal(peak_two, peak_one)
+    err_one = np.abs(fill_nearest(fill_background(one)) - truth).mean()
+    err_two = np.abs(fill_nearest(fill_background(two)) - truth).mean()
+    assert err_two < 0.85 * err_one, (err_one, err_two)  # measured 0.182 -> 0.138 px
+    with pytest.raises(ValueError, match="shift_window"):
+        match_disparity(left, right, shift_window=(7, 0), **kw)
+    with pytest.raises(ValueError, match="agree_tolerance"):
+        match_disparity(left, right, shift_window=(7, 13), agree_tolerance=-1.0, **kw)
