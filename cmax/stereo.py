@@ -11,9 +11,9 @@ start (the right events by the flow at their own pixel: the same rigid motion se
 the small ``w x b`` and disparity terms of the right flow are neglected), splatted per polarity
 (:func:`cmax.loss_kernels.splat`) and blurred by ``blur_px``; the two sharp images are matched
 (:func:`cmax.stereo_matching.match_disparity`: windowed NCC, shiftable windows of 11 and 17 px that
-must agree, sub-pixel parabola, left-right consistency check). Matched pixels give ``rho = d / (fx b)``; the others take, along their
-row, the farther of the nearest matches on either side (``depth_fill="background"``; rows without a
-match: the nearest match).
+must agree, sub-pixel parabola, left-right consistency check). Matched pixels give
+``rho = d / (fx b)``; the others take, along their row, the farther of the nearest matches on either
+side (``depth_fill="background"``; rows without a match: the nearest match).
 The depth does not depend on the monocular depth at all (whose shape follows the monocular
 direction's error). With the depth known, the rigid flow ``Bu w + rho Au v`` is linear in ``(w, v)``:
 starting from the monocular ``w`` and ``v = speed v_1`` (speed: the median over the matched event
