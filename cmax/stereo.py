@@ -116,9 +116,10 @@ class StereoEgomotionSolver:
             ``"nearest"`` (:func:`cmax.stereo_matching.fill_nearest` only), the pixels without a match;
             min_matched_fraction: the share of the left
             event pixels that must be matched, and min_median_ncc the median correlation over them
-            (else ``stereo_ambiguous``). Measured: the simulator's stereo windows match 93-99.6 % of
-            their event pixels at median correlations 0.93-0.985; a right window of another texture
-            "matched" 43 % at a median of 0.58.
+            (else ``stereo_ambiguous``). Measured: the demo's simulated stereo windows (dt = 4) match
+            91-97 % of their event pixels at median correlations 0.95-0.99 (93-99.6 % before the
+            left-right check and the second shift window); in the unit test a right window of another
+            texture "matched" 33 % at a median of 0.59.
         refine_motion, refine_max_events, refine_max_iter, refine_max_loss_increase: (``"matching"``) with
             the matched metric depth held fixed, ``w`` and ``v`` are refined by L-BFGS-B on the timestamp
             loss (module docstring), on at most ``refine_max_events`` events (stride subsample) and

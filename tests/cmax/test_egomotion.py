@@ -142,9 +142,10 @@ def test_stereo_makes_speed_and_depth_metric(method):
     left = _field_window(flow, seed=4)
     right = _field_window(flow, seed=4, shift_x=CAM.fx * 1.0 * rho)  # disparity fx b rho: 6 and 24 px
     # the median of three dither seeds (see test_rigid_motion_direction_and_depth_order). Measured over
-    # seeds 0-4 (2026-12-13): matching (motion refined on the matched depth): speed 0.945-0.991 m/s,
-    # direction 0.6-2.8 deg off, |w error| 0.0001-0.0019 rad/s, box 0.1237-0.1251 1/m, wall 0.0300-0.0301
-    # 1/m (99 % of the event pixels matched); without the refinement the monocular direction stays 22-25
+    # seeds 0-4 (2026-12-13, with the left-right check and the two shift windows): matching (motion refined
+    # on the matched depth): speed 0.966-0.996 m/s, direction 0.8-2.9 deg off, |w error| 0.0003-0.0014
+    # rad/s, box 0.1236-0.1250 1/m, wall 0.0299-0.0300 1/m (93 % of the event pixels matched; before the
+    # checks 0.945-0.991 m/s, 0.6-2.8 deg, 99 %); without the refinement the monocular direction stays 22-25
     # deg off (speed 1.16-1.36); scale: speed 1.15-1.36 m/s, box 0.136-0.145 1/m, wall 0.0305-0.0314 1/m
     box_tol, wall_tol, speed_tol = {"matching": (0.06, 0.02, 0.15), "scale": (0.25, 0.15, 0.5)}[method]
     speeds, boxes, walls, angles, w_errors = [], [], [], [], []
@@ -178,7 +179,7 @@ def test_stereo_makes_speed_and_depth_metric(method):
     with pytest.raises(CameraError, match="differ in size"):
         StereoEgomotionSolver(CAM, PinholeCamera(200.0, 200.0, 10.0, 10.0, (20, 20), baseline_m=0.1))
     if method == "matching":
-        # a right window of another texture: no convincing match (measured: 43 % "matched" at median 0.58)
+        # a right window of another texture: no convincing match (measured: 33 % "matched" at median 0.59)
         other = _field_window(flow, seed=9, shift_x=CAM.fx * 1.0 * rho)
         r = StereoEgomotionSolver(CAM, right_cam, other).solve(left, 0.0, 1.0)
         assert r.status == "stereo_ambiguous" and not r.metric and r.extras["stereo_ncc"] < 0.7
