@@ -49,6 +49,14 @@ def _pyplot():
     return plt
 
 
+def _save_titled(fig, path: str | os.PathLike, title: str | None) -> Path:
+    """The figure's optional suptitle, a tight layout, then :func:`save_figure_png`."""
+    if title:
+        fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    return save_figure_png(fig, path)
+
+
 def save_figure_png(fig, path: str | os.PathLike, dpi: int = 110) -> Path:
     """Save a matplotlib figure as PNG through a temporary file in the target folder + ``os.replace``,
     then close it. Returns the path."""
@@ -198,10 +206,7 @@ def save_window_figure(path: str | os.PathLike, gt_px, pred_px, event_count, eva
             ax.set_title(f"{label}\ncontrast {contrast:.3g} (Gaussian IWE)", fontsize=8)
             ax.set_xticks([])
             ax.set_yticks([])
-    if title:
-        fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
-    return save_figure_png(fig, path)
+    return _save_titled(fig, path, title)
 
 
 def save_depth_figure(path: str | os.PathLike, gt_m, pred_m, event_mask, *, max_depth_m: float = 30.0,
@@ -247,10 +252,7 @@ def save_depth_figure(path: str | os.PathLike, gt_m, pred_m, event_mask, *, max_
     for ax in axes:
         ax.set_xticks([])
         ax.set_yticks([])
-    if title:
-        fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
-    return save_figure_png(fig, path)
+    return _save_titled(fig, path, title)
 
 
 def _positions(name: str, a) -> np.ndarray:
