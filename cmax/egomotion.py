@@ -1,8 +1,8 @@
 """Egomotion solvers for one window: rotation (3-DoF) and rigid motion with per-patch inverse depth.
 
 Both minimise the timestamp loss (Zhu et al. 2019, eqs. 5-8; :mod:`cmax.loss_kernels`) of the events
-warped by the motion field of :mod:`cmax.motion_models`, with L-BFGS-B on the exact gradient (chain
-rule through the field onto the kernel's ``dL/du, dL/dv``). They reuse the patch-flow solver's
+warped by the motion field of :mod:`cmax.motion_models`, with quasi-Newton steps on the exact gradient
+(chain rule through the field onto the kernel's ``dL/du, dL/dv``). They reuse the patch-flow solver's
 measures against the loss's traps (:mod:`cmax.patch_flow`): a seeded sub-pixel dither of the event
 coordinates and ``T = St / (S1 + eps)`` against the discontinuity at zero flow on integer
 coordinates, a canvas padded by ``canvas_margin_px`` (with the flow bounded by it) against pushing
@@ -17,9 +17,9 @@ Rotation (:class:`RotationSolver`):
 1. a discrete search over a grid of angular velocities (pitch/yaw within +-``search_range_px`` pixels
    per window at the image centre, roll within the same at the image corners), scored on a
    downscaled canvas (:func:`cmax.patch_scores.patch_scores`, one patch);
-2. L-BFGS from the best candidate on coarse-to-fine levels (``level_scales``), each evaluation one
-   fused kernel call (:meth:`cmax.loss_kernels.TimestampLoss.linear_field`: flow, loss and chain rule
-   onto ``w``).
+2. BFGS from the best candidate on coarse-to-fine levels (``level_scales``), each level one compiled
+   call (:func:`cmax.fused_bfgs.minimize_linear_field`) whose evaluations are the fused kernel
+   (:meth:`cmax.loss_kernels.TimestampLoss.linear_field`: flow, loss and chain rule onto ``w``).
 3. A solution lowering the loss by less than ``min_improvement`` (relative to zero motion) is
    reported as ``no_motion`` with zero velocity (the camera barely moves; flagged, not diverged).
 
@@ -50,6 +50,7 @@ from scipy.optimize import minimize
 
 from .camera import PinholeCamera
 from .events import Events
+from .fused_bfgs import minimize_linear_field
 from .motion_models import DenseRigidBasis, RigidField, RotationField, rotation_basis
 from .patch_flow import PatchFlowConfig, PatchFlowSolver, _blas_controller
 from .patch_model import PatchGrid
@@ -58,9 +59,10 @@ from .rigid_fit import fit_rigid_to_flow, sphere_directions
 from .smoothness import charbonnier_smoothness
 
 __all__ = ["EgomotionConfig", "EgomotionResult", "EgomotionSolver", "RotationSolver", "solve_egomotion",
-           "solve_rotation", "sphere_directions", "RIGID_INITS"]
+           "solve_rotation", "sphere_directions", "RIGID_INITS", "ROTATION_OPTIMIZERS"]
 
 RIGID_INITS = ("flow", "sweep")
+ROTATION_OPTIMIZERS = ("bfgs", "lbfgsb")
 
 
 @dataclass(frozen=True)
@@ -69,7 +71,11 @@ class EgomotionConfig:
 
     eps, canvas_margin_px, dither, dither_seed, tau_refs: as :class:`cmax.patch_flow.PatchFlowConfig`.
     level_scales / level_max_events / max_iter: the rotation solve's levels (image scale, events used
-        (stride subsample, 0 = all), L-BFGS iterations). ftol: L-BFGS relative tolerance.
+        (stride subsample, 0 = all), quasi-Newton iterations). ftol: their relative tolerance.
+    rotation_optimizer: ``"bfgs"`` (default): :func:`cmax.fused_bfgs.minimize_linear_field`, the whole
+        level in one compiled call (a fresh inverse Hessian per level), first step
+        ``bfgs_step0_px`` px of flow at the farthest corner; ``"lbfgsb"``: scipy's L-BFGS-B (the earlier
+        default; its per-evaluation Python overhead was about 0.12 ms of a 0.4-0.6 ms evaluation).
     search_range_px, search_steps, roll_steps, search_max_events, search_scale: the rotation search grid
         (``search_steps`` per pitch/yaw axis, ``roll_steps`` for roll; < 2 disables the search).
     min_events: fewer events -> ``too_few_events``. min_improvement: relative loss decrease below which
@@ -117,10 +123,12 @@ class EgomotionConfig:
     level_max_events: tuple[int, ...] = (3000, 8000)
     max_iter: tuple[int, ...] = (30, 8)
     ftol: float = 1e-5
+    rotation_optimizer: str = "bfgs"
+    bfgs_step0_px: float = 1.0
     search_range_px: float = 24.0
     search_steps: int = 5
     roll_steps: int = 3
-    search_max_events: int = 1000
+    search_max_events: int = 500
     search_scale: float = 0.25
     min_events: int = 100
     min_improvement: float = 0.02
@@ -159,6 +167,11 @@ class EgomotionConfig:
             raise ValueError("eps, dither, depth_smooth_weight must be >= 0 and depth_smooth_eps > 0")
         if self.num_directions < 1 or min(self.depth_patch_sizes) < 1:
             raise ValueError("num_directions and depth_patch_sizes must be >= 1")
+        if self.rotation_optimizer not in ROTATION_OPTIMIZERS:
+            raise ValueError(f"unknown rotation_optimizer {self.rotation_optimizer!r}; use one of "
+                             f"{ROTATION_OPTIMIZERS}")
+        if not self.bfgs_step0_px > 0:
+            raise ValueError("bfgs_step0_px must be > 0")
         if self.rigid_init not in RIGID_INITS:
             raise ValueError(f"unknown rigid_init {self.rigid_init!r}; use one of {RIGID_INITS}")
         if self.init_patch_size < 1 or self.init_directions < 1 or self.init_min_events < 1:
@@ -248,9 +261,9 @@ class RotationSolver:
         return self._dense_basis
 
     # -- shared helpers ------------------------------------------------------------------------------
-    def _level(self, win: _Window, grid: PatchGrid, scale: float, max_events: int):
-        """A patch-flow ``_Level`` (canvas coordinates, fixed normalisation) plus the full-resolution
-        coordinates of its events."""
+    def _level(self, win: _Window, grid: PatchGrid | None, scale: float, max_events: int):
+        """A patch-flow ``_Level`` (canvas coordinates, fixed normalisation; ``grid`` None: no patch model)
+        plus the full-resolution coordinates of its events."""
         n = win.x.shape[0]
         stride = max(1, int(np.ceil(n / max_events))) if max_events else 1
         # levels of one window on one canvas with one subsample share coordinates and normalisation
@@ -301,8 +314,7 @@ class RotationSolver:
         corner = float(np.hypot(max(cam.cx, w - 1 - cam.cx) / cam.fx, max(cam.cy, h - 1 - cam.cy) / cam.fy))
         roll = np.linspace(-r, r, max(c.roll_steps, 1)) / (0.5 * (cam.fx + cam.fy) * corner)
         cands = np.array([(py / cam.fy, -px / cam.fx, rz) for py in a for px in a for rz in roll])
-        grid = PatchGrid(self.shape, float(max(h, w)), "constant")
-        level, xs, ys = self._level(win, grid, c.search_scale, c.search_max_events)
+        level, xs, ys = self._level(win, None, c.search_scale, c.search_max_events)
         field = RotationField(cam, xs, ys)
         u = cands @ field.bu.T * level.scale
         v = cands @ field.bv.T * level.scale
@@ -312,19 +324,29 @@ class RotationSolver:
         return cands[int(np.argmin(scores))]
 
     def _rotation_levels(self, win: _Window, omega: np.ndarray, counter) -> tuple[np.ndarray, int]:
-        """L-BFGS-B on each level, coarse to fine, from ``omega`` (rad per window), one fused kernel call
-        per evaluation."""
+        """Quasi-Newton on each level, coarse to fine, from ``omega`` (rad per window), one fused kernel call
+        per evaluation (``rotation_optimizer``: the compiled BFGS, or scipy's L-BFGS-B)."""
         c = self.config
-        grid = PatchGrid(self.shape, float(max(self.shape)), "constant")
         bounds = self._omega_bounds()
         its = 0
+        # px of flow (full resolution, at the farthest corner) per rad per window: the BFGS's units
+        peak = c.canvas_margin_px / np.array([b[1] for b in bounds])
         for scale, cap, iters in zip(c.level_scales, c.level_max_events, c.max_iter, strict=True):
-            level, xs, ys = self._level(win, grid, scale, cap)
+            level, xs, ys = self._level(win, None, scale, cap)
             bu, bv = rotation_basis(self.camera, xs, ys)
             # the flow is linear in w: flow, loss and chain rule in one kernel call
             wu = np.ascontiguousarray(bu * level.scale)
             wv = np.ascontiguousarray(bv * level.scale)
             idx = np.ascontiguousarray(np.broadcast_to(np.arange(3), bu.shape))
+            if c.rotation_optimizer == "bfgs":
+                omega, value, nit, nfev = minimize_linear_field(
+                    level.loss, level.x, level.y, level.tau, level.pol, idx, wu, idx, wv, omega, bounds, peak,
+                    norm=level.z, step0=c.bfgs_step0_px, max_iter=iters, ftol=c.ftol)
+                counter[0] += nfev
+                its += nit
+                # the loss at the solution on this level's events (``loss_after`` when they are its score's)
+                win.cache["rotation_solution"] = (scale, cap, omega.copy(), value)
+                continue
 
             def fun(theta, level=level, wu=wu, wv=wv, idx=idx):
                 counter[0] += 1
@@ -336,13 +358,13 @@ class RotationSolver:
                            method="L-BFGS-B", bounds=bounds,
                            options={"maxiter": iters, "ftol": c.ftol, "gtol": 1e-12, "maxcor": 10})
             omega, its = res.x, its + int(res.nit)
+            win.cache["rotation_solution"] = (scale, cap, omega.copy(), float(res.fun))
         return omega, its
 
     def _full_loss(self, win: _Window):
         """(loss function of per-event flows at full resolution, its events' coordinates): on at most
         ``score_max_events`` events (stride subsample), the score of ``loss_before`` / ``loss_after``."""
-        grid = PatchGrid(self.shape, float(max(self.shape)), "constant")
-        level, xs, ys = self._level(win, grid, 1.0, self.config.score_max_events)
+        level, xs, ys = self._level(win, None, 1.0, self.config.score_max_events)
 
         def loss(u, v):
             if not (np.any(u) or np.any(v)):
@@ -367,7 +389,12 @@ class RotationSolver:
         full, xs, ys = self._full_loss(win)
         zero = np.zeros(xs.shape[0])
         before = full(zero, zero)
-        after = full(*RotationField(self.camera, xs, ys).flow(omega))
+        sol = win.cache.get("rotation_solution")
+        if (sol is not None and sol[0] == 1.0 and sol[1] == self.config.score_max_events
+                and np.array_equal(sol[2], omega)):
+            after = sol[3]  # the last level is the score's (same events, canvas and normalisation)
+        else:
+            after = full(*RotationField(self.camera, xs, ys).flow(omega))
         status = "ok"
         if not after < before * (1.0 - self.config.min_improvement):
             omega, after, status = np.zeros(3), before, "no_motion"

@@ -276,14 +276,14 @@ class FlowResult:
 class _Level:
     """One level's data: events in canvas coordinates of a downscaled image, and its loss."""
 
-    grid: PatchGrid
+    grid: PatchGrid | None  # None: no patch model (the egomotion solvers' rotation levels)
     scale: float
     loss: TimestampLoss
     x: np.ndarray
     y: np.ndarray
     tau: np.ndarray
     pol: np.ndarray
-    sampler: PatchSampler
+    sampler: PatchSampler | None
     index: int = 0
     z: float = 1.0
     zero_loss: float = float("nan")
@@ -328,7 +328,7 @@ class PatchFlowSolver:
             self._losses[shape] = TimestampLoss(shape, c.tau_refs, c.eps, normalize=False)
         return self._losses[shape]
 
-    def _make_level(self, grid: PatchGrid, scale: float, x, y, tau, pol, max_events: int | None,
+    def _make_level(self, grid: PatchGrid | None, scale: float, x, y, tau, pol, max_events: int | None,
                     cache: dict | None = None, key=None) -> _Level:
         """Events (full-res coordinates) mapped onto the padded canvas of an image scaled by ``scale``.
 
@@ -356,7 +356,7 @@ class PatchFlowSolver:
             zero_loss = value / z
             if cache is not None:
                 cache[key] = (xs, ys, ts, ps, z, zero_loss)
-        level = _Level(grid, scale, loss, xs, ys, ts, ps, grid.sampler(x[sel], y[sel]))
+        level = _Level(grid, scale, loss, xs, ys, ts, ps, None if grid is None else grid.sampler(x[sel], y[sel]))
         level.z = z
         level.zero_loss = zero_loss
         return level

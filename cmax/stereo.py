@@ -350,8 +350,7 @@ class StereoEgomotionSolver:
         win = mono._prepare(events, t0_s, t0_s + duration)
         if isinstance(win, str):
             return None
-        grid = PatchGrid(self.left.sensor_size, float(max(self.left.sensor_size)), "constant")
-        level, xs, ys = mono._level(win, grid, 1.0, self.refine_max_events)
+        level, xs, ys = mono._level(win, None, 1.0, self.refine_max_events)
         rho = sample(inverse_depth, xs, ys)
         bu, bv = rotation_basis(self.left, xs, ys)
         au, av = translation_basis(self.left, xs, ys)

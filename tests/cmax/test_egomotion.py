@@ -81,7 +81,8 @@ def test_rotation_recovers_3d_rotation_from_zero_start():
     ev = _field_window(rigid_flow_dense(CAM, w_true), seed=2)
     r = RotationSolver(CAM).solve(ev, 0.0, 1.0)
     assert np.linalg.norm(r.angular_velocity_rad_per_s - w_true) < 0.004
-    # the search is not what finds it: L-BFGS alone from zero (dither + eps in T) gets there too
+    # the search is not what finds it: BFGS alone from zero (dither + eps in T) gets there too (measured
+    # 0.0022 rad; 0.0090 while its convergence test also stopped after backtracked steps)
     r2 = RotationSolver(CAM, EgomotionConfig(search_steps=0)).solve(ev, 0.0, 1.0)
     assert np.linalg.norm(r2.angular_velocity_rad_per_s - w_true) < 0.004
 
@@ -91,11 +92,13 @@ def test_rotation_recovers_3d_rotation_from_zero_start():
 # One solve is a draw, and the objective's own minimum (L-BFGS started at the true motion ends there) is
 # ~24 deg off on this scene. The flow start (the rigid fit to the patch-flow solution is itself 12-17 deg
 # off) ends at that minimum every time: 22.2 / 21.9 / 22.3 / 24.5 / 24.6 deg, w error 0.017-0.019 rad,
-# flow AEE 0.19-0.24 of the mean flow. The sweep's start stops short of it by chance: 6.4 / 15.3 / 9.4 /
-# 22.5 / 13.5 deg, w error 0.003-0.007 rad, flow 0.21-0.24 (the configuration before the speed work:
-# 7.0 / 24.5 / 28.8 deg on seeds 0-2; an earlier bound of 15 deg on seed 0 alone held by the draw). On
-# the simulated driving sequence the flow start is the better one (cmax.egomotion.EgomotionConfig).
-RIGID_BOUNDS = {"flow": (26.0, 30.0, 0.025, 0.25), "sweep": (20.0, 35.0, 0.012, 0.25)}
+# flow AEE 0.19-0.24 of the mean flow. The sweep's start (from the rotation solve) ends there too on
+# three seeds since that solve's compiled BFGS: 9.6 / 26.4 / 26.4 / 27.9 / 22.9 deg, w error 0.0014-0.032
+# rad (median 0.0047), flow 0.21-0.27, each at a lower objective than before. With scipy's L-BFGS-B in the
+# rotation solve it stopped short of the minimum by chance: 6.4 / 15.3 / 9.4 / 22.5 / 13.5 deg (the
+# configuration before the speed work: 7.0 / 24.5 / 28.8 deg on seeds 0-2). On the simulated driving
+# sequence the flow start is the better one (cmax.egomotion.EgomotionConfig).
+RIGID_BOUNDS = {"flow": (26.0, 30.0, 0.025, 0.25), "sweep": (28.0, 35.0, 0.012, 0.3)}
 
 
 @pytest.mark.parametrize("init", sorted(RIGID_BOUNDS))
@@ -126,7 +129,8 @@ def test_rigid_motion_direction_and_depth_order(init):
     extras = r.extra_arrays()
     assert extras["relative_inverse_depth"].shape == SHAPE and "inverse_depth" not in extras
     # the inverse depth puts the box in front of the wall (true ratio 4; the 64 / 32 px bilinear depth
-    # grid blurs the box edges): measured box / wall median 1.21-1.59 (flow start), 1.19-2.56 (sweep)
+    # grid blurs the box edges): measured box / wall median 1.30-1.78 (flow start), 1.09-2.26 (sweep);
+    # the assert is on the last seed's
     d = extras["relative_inverse_depth"]
     assert np.median(d[box]) > 1.1 * np.median(d[~box])
 

@@ -136,3 +136,6 @@ def test_dense_basis_equals_rigid_flow_dense():
     basis = DenseRigidBasis(CAM)
     np.testing.assert_allclose(basis.flow(w), rigid_flow_dense(CAM, w), rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(basis.flow(w, v, rho), rigid_flow_dense(CAM, w, v, rho), rtol=1e-12, atol=1e-12)
+    # one inverse depth for every pixel (the constant-depth baseline's call), and v without a depth
+    np.testing.assert_allclose(basis.flow(w, v, 0.5), rigid_flow_dense(CAM, w, v, 0.5), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(basis.flow(w, v), rigid_flow_dense(CAM, w, v), rtol=1e-12, atol=1e-12)
