@@ -337,7 +337,7 @@ class RotationSolver:
             # the flow is linear in w: flow, loss and chain rule in one kernel call
             wu = np.ascontiguousarray(bu * level.scale)
             wv = np.ascontiguousarray(bv * level.scale)
-            idx = np.ascontiguousarray(np.broadcast_to(np.arange(3), bu.shape))
+            idx = np.arange(3)[None]  # one row of parameter indices for every event
             if c.rotation_optimizer == "bfgs":
                 omega, value, nit, nfev = minimize_linear_field(
                     level.loss, level.x, level.y, level.tau, level.pol, idx, wu, idx, wv, omega, bounds, peak,

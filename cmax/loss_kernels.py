@@ -275,7 +275,20 @@ def _linear_field_loss_kernel(x, y, tau, pol, iu, wu, iv, wv, v_offset, theta, t
     # a patch grid's bilinear model (the same four patches and weights for u and v) is unrolled:
     # about 1.5x faster than the general loops on 30k events
     shared4 = ku == 4 and kv == 4 and iu is iv and wu is wv
-    if shared4:
+    # one row of indices for every event (a global model: rotation, rigid motion at known depth): the
+    # chain rule is then a dot product per parameter, accumulated in a register
+    one_row = iu.shape[0] == 1 and iv.shape[0] == 1 and n != 1
+    if one_row:
+        for i in range(n):
+            a = 0.0
+            for j in range(ku):
+                a += wu[i, j] * theta[iu[0, j]]
+            b = 0.0
+            for j in range(kv):
+                b += wv[i, j] * theta[iv[0, j] + v_offset]
+            u[i] = a
+            v[i] = b
+    elif shared4:
         for i in range(n):
             q0, q1, q2, q3 = iu[i, 0], iu[i, 1], iu[i, 2], iu[i, 3]
             w0, w1, w2, w3 = wu[i, 0], wu[i, 1], wu[i, 2], wu[i, 3]
@@ -296,7 +309,18 @@ def _linear_field_loss_kernel(x, y, tau, pol, iu, wu, iv, wv, v_offset, theta, t
                             touched, gu, gv, losses, counts)
     for k in range(grad.shape[0]):
         grad[k] = 0.0
-    if shared4:
+    if one_row:
+        for j in range(ku):
+            acc = 0.0
+            for i in range(n):
+                acc += wu[i, j] * gu[i]
+            grad[iu[0, j]] += acc
+        for j in range(kv):
+            acc = 0.0
+            for i in range(n):
+                acc += wv[i, j] * gv[i]
+            grad[iv[0, j] + v_offset] += acc
+    elif shared4:
         for i in range(n):
             q0, q1, q2, q3 = iu[i, 0], iu[i, 1], iu[i, 2], iu[i, 3]
             w0, w1, w2, w3 = wu[i, 0], wu[i, 1], wu[i, 2], wu[i, 3]
@@ -554,7 +578,8 @@ class TimestampLoss:
         :meth:`__call__` on that flow followed by the chain rule.
 
         ``x, y, tau`` float64 (N,), ``pol`` int64 (N,); ``iu, iv`` int64 (N, Ku), (N, Kv) indices into
-        ``theta`` (unchecked); ``wu, wv`` float64 of the same shapes; ``theta`` float64 (K,). A patch grid
+        ``theta`` (unchecked), or (1, Ku), (1, Kv): one row for every event (a global model: faster);
+        ``wu, wv`` float64 (N, Ku), (N, Kv); ``theta`` float64 (K,). A patch grid
         passes the same (idx, wts) for u and v with ``v_offset`` = the number of patches.
         """
         n = x.shape[0]

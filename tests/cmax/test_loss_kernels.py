@@ -370,3 +370,14 @@ def test_linear_field_equals_flow_then_chain_rule():
     assert fused == pytest.approx(value, rel=1e-12)
     np.testing.assert_allclose(grad, expected, rtol=1e-10, atol=1e-14)
     assert grad.shape == (k,) and np.any(grad != 0)
+
+    # one row of indices shared by every event (a global model): the same loss and gradient as the rows
+    # written out, also with a v offset
+    row_u, row_v = np.array([[4, 0, 2]]), np.array([[1, 3]])
+    full_u, full_v = np.repeat(row_u, n, axis=0), np.repeat(row_v, n, axis=0)
+    for off in (0, 2):
+        a = loss.linear_field(x, y, tau, pol, full_u, wu, full_v, wv, theta, v_offset=off)
+        b = loss.linear_field(x, y, tau, pol, row_u, wu, row_v, wv, theta, v_offset=off)
+        assert b[0] == pytest.approx(a[0], rel=1e-12)
+        np.testing.assert_allclose(b[1], a[1], rtol=1e-10, atol=1e-14)
+        assert np.count_nonzero(b[1]) == 5
