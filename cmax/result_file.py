@@ -51,6 +51,7 @@ __all__ = [
     "SolveResult",
     "WindowRecord",
     "read_result",
+    "read_window_array",
     "read_window_flow",
     "summarize",
     "to_jsonable",
@@ -375,13 +376,19 @@ def read_result(path: str | os.PathLike, load_flow: bool = True) -> SolveResult:
 
 def read_window_flow(path: str | os.PathLike, k: int) -> np.ndarray:
     """Flow of window ``k`` only, (2, H, W) float32 [px/s]."""
+    return read_window_array(path, "flow_px_per_s", k)
+
+
+def read_window_array(path: str | os.PathLike, key: str, k: int) -> np.ndarray:
+    """Window ``k`` of the per-window array ``key`` (e.g. ``flow_px_per_s``, or a solver's extra array such
+    as ``inverse_depth``) only, as float32; ResultFileError naming the file and key when it is absent."""
     path = Path(path)
     with _open(path) as f:
-        ds = f.get("flow_px_per_s")
+        ds = f.get(key)
         if not isinstance(ds, h5py.Dataset):
-            raise ResultFileError(f"{path}: missing key 'flow_px_per_s'")
+            raise ResultFileError(f"{path}: missing key {key!r}")
         if not 0 <= int(k) < ds.shape[0]:
-            raise ResultFileError(f"{path}: window {k} outside [0, {ds.shape[0]})")
+            raise ResultFileError(f"{path}: {key}: window {k} outside [0, {ds.shape[0]})")
         return np.asarray(ds[int(k)], dtype=np.float32)
 
 

@@ -243,23 +243,26 @@ class EventWindowDataset(Dataset):
 _EVENT_KEYS = ("x", "y", "tau", "pol", "p")
 
 
-def _check_teacher(tpath: Path, data_path: Path, num_events: int, count: int, size) -> None:
-    """A teacher result file must be ``cmax solve data_path --window-events num_events`` (ValueError)."""
+def _check_teacher(tpath: Path, data_path: Path, num_events: int, count: int, size,
+                   owner: str = "EventWindowDataset", solve_options: str = "") -> None:
+    """A teacher result file must be ``cmax solve data_path --window-events num_events`` (ValueError;
+    ``owner`` names the dataset class, ``solve_options`` the command's other options in the message)."""
+    command = f"cmax solve {data_path}{solve_options} --window-events {num_events}"
     try:
         r = read_result(tpath, load_flow=False)
     except (OSError, ValueError) as exc:
-        raise ValueError(f"EventWindowDataset: teacher file {tpath}: {exc}") from exc
+        raise ValueError(f"{owner}: teacher file {tpath}: {exc}") from exc
     a = r.attrs
     if a.get("windowing") != "events" or int(a.get("window_events", -1)) != num_events:
-        raise ValueError(f"EventWindowDataset: teacher file {tpath} holds windows "
+        raise ValueError(f"{owner}: teacher file {tpath} holds windows "
                          f"{a.get('windowing')!r} / {a.get('window_events')} events; expected windows of "
-                         f"num_events={num_events} events (cmax solve {data_path} --window-events {num_events})")
+                         f"num_events={num_events} events ({command})")
     if len(r) < count or tuple(r.sensor_size) != tuple(size):
-        raise ValueError(f"EventWindowDataset: teacher file {tpath} has {len(r)} windows of {r.sensor_size}; "
-                         f"{data_path} needs {count} of {tuple(size)}")
+        raise ValueError(f"{owner}: teacher file {tpath} has {len(r)} windows of {r.sensor_size}; "
+                         f"{data_path} needs {count} of {tuple(size)} ({command})")
     src = a.get("source_file")
     if src is not None and Path(src).name != data_path.name:
-        raise ValueError(f"EventWindowDataset: teacher file {tpath} was solved on {src}, not {data_path}")
+        raise ValueError(f"{owner}: teacher file {tpath} was solved on {src}, not {data_path}")
 
 
 def collate_event_windows(samples: Sequence[dict]) -> dict:

@@ -60,7 +60,7 @@ from .losses import charbonnier_smoothness_torch, sample_flow_at_events
 from .stereo_loss import event_count_image, lr_consistency_loss, soft_census_transform_torch, stereo_census_loss
 from .torch_loss import timestamp_loss
 
-__all__ = ["EGODEPTH_TERMS", "camera_flow_at_events", "egodepth_loss"]
+__all__ = ["EGODEPTH_TERMS", "camera_flow_at_events", "disparity_teacher_loss", "egodepth_loss"]
 
 EGODEPTH_TERMS = ("temporal", "stereo", "consistency", "smoothness")
 """The loss terms, in the order of the paper's total."""
@@ -210,6 +210,45 @@ def egodepth_loss(out_left: Mapping, out_right: Mapping, batch: Mapping, num_bin
     out.update(totals)
     out["loss"] = weighted
     return out
+
+
+def disparity_teacher_loss(out_left: Mapping, batch: Mapping) -> Tensor:
+    """Mean over decoder scales of the mean absolute difference (px of the input grid) between the left
+    disparity (each scale upsampled to the input grid, :func:`learned.egodepth_geometry.upsample_disparity`)
+    and ``batch["teacher_disparity"]`` (B, 1, H, W; NaN = no teacher there) at the left events' pixels.
+
+    The teacher is the classical stereo solver's depth of the same window
+    (:class:`learned.stereo_dataset.StereoEventWindowDataset` with ``teacher_files``): label-free, as the
+    flow network's teacher term (:func:`learned.losses.teacher_loss`). Zero (with a gradient of zero) when
+    no event has a teacher value.
+    """
+    if "teacher_disparity" not in batch:
+        raise KeyError("disparity_teacher_loss: batch has no 'teacher_disparity' "
+                       "(use StereoEventWindowDataset(teacher_files=...))")
+    disp = list(out_left["disparity"])
+    finest = disp[-1]
+    size = (int(finest.shape[2]), int(finest.shape[3]))
+    teacher = torch.as_tensor(batch["teacher_disparity"]).to(finest.device, finest.dtype)
+    if teacher.shape != (finest.shape[0], 1, *size):
+        raise ValueError(f"teacher_disparity has shape {tuple(teacher.shape)}, expected "
+                         f"{(finest.shape[0], 1, *size)}")
+    ev = batch["left"]
+    x, y = torch.as_tensor(ev["x"]).to(finest.device), torch.as_tensor(ev["y"]).to(finest.device)
+    offsets = torch.as_tensor(ev["offsets"]).to(finest.device)
+    # nearest pixel of each event (the events sit on integer pixels of the crop)
+    xi = x.round().long().clamp(0, size[1] - 1)
+    yi = y.round().long().clamp(0, size[0] - 1)
+    counts = torch.diff(offsets)
+    b = torch.repeat_interleave(torch.arange(finest.shape[0], device=finest.device), counts)
+    target = teacher[b, 0, yi, xi]
+    valid = torch.isfinite(target)
+    if not bool(valid.any()):
+        return finest.sum() * 0.0
+    total = finest.new_zeros(())
+    for d in disp:
+        full = upsample_disparity(d, size)
+        total = total + (full[b, 0, yi, xi][valid] - target[valid]).abs().mean()
+    return total / len(disp)
 
 
 def _outside_px(xw: Tensor, yw: Tensor, size: tuple[int, int]) -> Tensor:

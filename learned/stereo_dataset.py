@@ -17,6 +17,13 @@ A sample: ``{"left": camera sample, "right": camera sample, "intrinsics_left", "
 camera sample holding the keys of an :class:`~learned.dataset.EventWindowDataset` sample.
 :func:`collate_stereo_windows` batches them (:func:`learned.dataset.collate_event_windows` per camera).
 
+Depth teacher (optional, ``teacher_files``: one result file of ``cmax solve DATA --method
+stereo-egomotion --window-events N --calib C`` per data file, no ground truth): each sample then also
+holds ``teacher_disparity`` (1, h, w) float32, the classical stereo solver's metric inverse depth of
+the sample's window (``inverse_depth``, 1/m) as left-camera disparity ``fx b rho`` in px over the crop,
+NaN where the solver gave none (a window it flagged, or no finite depth). Used by
+:func:`learned.egodepth_loss.disparity_teacher_loss`.
+
 Checks (errors name the file and the key): the right camera absent (group ``davis/right``) or without
 events; the two cameras' event streams covering different times (first or last event more than
 ``max_time_offset_s`` apart: not synchronised, or files of different lengths); sensors of different
@@ -35,8 +42,9 @@ from torch.utils.data import Dataset
 
 from cmax.camera import PinholeCamera
 from cmax.mvsec import MvsecData, MvsecFormatError
+from cmax.result_file import ResultFileError, read_result, read_window_array
 
-from .dataset import EventWindowDataset, collate_event_windows
+from .dataset import EventWindowDataset, _check_teacher, collate_event_windows
 from .egodepth_geometry import crop_intrinsics
 from .volume import event_volume
 
@@ -84,6 +92,23 @@ def check_stereo_file(left_path: str | os.PathLike, right_path: str | os.PathLik
         right.close()
 
 
+def _check_teacher_depth(tpath: Path, data_path: Path, num_events: int) -> np.ndarray:
+    """A depth teacher must hold the stereo solver's metric ``inverse_depth`` (ValueError naming the key);
+    returns which of its windows are ``ok`` (the others give no teacher)."""
+    try:
+        r = read_result(tpath, load_flow=False)
+    except ResultFileError as exc:
+        raise ValueError(f"StereoEventWindowDataset: teacher file {tpath}: {exc}") from exc
+    extras = r.extras
+    if "inverse_depth" not in extras:
+        found = (" (it holds the monocular relative_inverse_depth: a monocular solve, or a stereo solve that solved "
+                 "no window)") if "relative_inverse_depth" in extras else ""
+        raise ValueError(f"StereoEventWindowDataset: teacher file {tpath}: missing key 'inverse_depth'{found}; "
+                         f"a depth teacher is `cmax solve {data_path} --method stereo-egomotion --calib CALIB "
+                         f"--window-events {num_events}`")
+    return np.asarray(r.ok, dtype=bool)
+
+
 class StereoEventWindowDataset(Dataset):
     """Left / right samples (see the module docstring).
 
@@ -96,13 +121,16 @@ class StereoEventWindowDataset(Dataset):
         right_files: the files holding the right camera, one per file (default: the same files).
         rectify: optional ``{"left": f, "right": g}`` rectifying callables ``Events -> Events``.
         max_time_offset_s: tolerance of the synchronisation check (:func:`check_stereo_file`).
+        teacher_files: optional, one stereo-egomotion result file per data file (see the module
+            docstring).
     """
 
     def __init__(self, files: str | os.PathLike | Sequence[str | os.PathLike], left_camera: PinholeCamera,
                  right_camera: PinholeCamera, num_events: int = 30000, crop: tuple[int, int] = (256, 256),
                  num_bins: int = 9, seed: int = 0, random_crop: bool = False, random_start: bool = False,
                  right_files: Sequence[str | os.PathLike] | None = None,
-                 rectify: Mapping[str, Callable] | None = None, max_time_offset_s: float = 0.1) -> None:
+                 rectify: Mapping[str, Callable] | None = None, max_time_offset_s: float = 0.1,
+                 teacher_files: Sequence[str | os.PathLike] | None = None) -> None:
         if isinstance(files, (str, os.PathLike)):
             files = [files]
         files = [Path(f) for f in files]
@@ -126,6 +154,19 @@ class StereoEventWindowDataset(Dataset):
         self.left = EventWindowDataset(files, num_events=num_events, crop=crop, num_bins=num_bins, seed=seed,
                                        camera="left", random_crop=random_crop, random_start=random_start)
         self.files, self.right_files = files, right
+        self.teacher_files = None
+        self._teacher_ok: list[np.ndarray] = []
+        if teacher_files is not None:
+            self.teacher_files = [Path(t) for t in teacher_files]
+            if len(self.teacher_files) != len(files):
+                raise ValueError(f"StereoEventWindowDataset: {len(self.teacher_files)} teacher files for "
+                                 f"{len(files)} data files (one per data file)")
+            counts = np.diff(self.left._cum)
+            for path, tpath, count, size in zip(files, self.teacher_files, counts, self.left.sensor_sizes,
+                                                strict=True):
+                _check_teacher(tpath, path, num_events, int(count), size, "StereoEventWindowDataset",
+                               " --method stereo-egomotion --calib CALIB")
+                self._teacher_ok.append(_check_teacher_depth(tpath, path, num_events))
         self.left_camera, self.right_camera = left_camera, right_camera
         self.rectify = None if rectify is None else dict(rectify)
         self._readers: dict[tuple[str, int], MvsecData] = {}
@@ -197,7 +238,18 @@ class StereoEventWindowDataset(Dataset):
         r1 = right.search_time(np.nextafter(t1, np.inf))
         rev = right.events(r0, r1)
         lc, rc = self.left_camera, self.right_camera
+        extra = {}
+        if self.teacher_files is not None:
+            k = int(index if index >= 0 else index + len(self)) - int(self.left._cum[f])
+            x0, y0 = origin
+            ch, cw = self.crop
+            rho = read_window_array(self.teacher_files[f], "inverse_depth", k)[y0:y0 + ch, x0:x0 + cw]
+            with np.errstate(invalid="ignore"):
+                good = np.isfinite(rho) & (rho >= 0) & bool(self._teacher_ok[f][k])
+                disp = np.where(good, np.float32(lc.fx * rc.baseline_m) * rho, np.float32(np.nan))
+            extra["teacher_disparity"] = torch.from_numpy(np.ascontiguousarray(disp[None], dtype=np.float32))
         return {
+            **extra,
             "left": self._camera_sample("left", ev, t0, t1, origin, f, start),
             "right": self._camera_sample("right", rev, t0, t1, origin, f, r0),
             "intrinsics_left": crop_intrinsics(lc.fx, lc.fy, lc.cx, lc.cy, origin)[0],
@@ -215,10 +267,15 @@ class StereoEventWindowDataset(Dataset):
 def collate_stereo_windows(samples: Sequence[dict]) -> dict:
     """Batch of :class:`StereoEventWindowDataset` samples: ``left`` / ``right`` collated by
     :func:`learned.dataset.collate_event_windows`; ``intrinsics_left`` / ``_right`` (B, 4),
-    ``baseline_m``, ``cx_offset_px`` (B,) float64."""
+    ``baseline_m``, ``cx_offset_px`` (B,) float64; ``teacher_disparity`` (B, 1, h, w) where every sample
+    has one."""
     if len(samples) == 0:
         raise ValueError("collate_stereo_windows needs at least one sample")
+    extra = {}
+    if all("teacher_disparity" in s for s in samples):
+        extra["teacher_disparity"] = torch.stack([s["teacher_disparity"] for s in samples])
     return {
+        **extra,
         "left": collate_event_windows([s["left"] for s in samples]),
         "right": collate_event_windows([s["right"] for s in samples]),
         "intrinsics_left": torch.stack([torch.as_tensor(s["intrinsics_left"]) for s in samples]),

@@ -60,11 +60,19 @@ import torch
 
 from cmax.camera import PinholeCamera
 
-from .egodepth_loss import STEREO_RESOLUTIONS, egodepth_loss
+from .egodepth_loss import STEREO_RESOLUTIONS, disparity_teacher_loss, egodepth_loss
 from .egodepth_network import EgoDepthNet
 from .network import WIDTHS
 from .stereo_dataset import StereoEventWindowDataset, collate_stereo_windows
-from .train import CheckpointError, TrainConfig, check_resume, load_checkpoint, model_from_checkpoint, run_training
+from .train import (
+    CheckpointError,
+    TrainConfig,
+    check_resume,
+    load_checkpoint,
+    model_from_checkpoint,
+    run_training,
+    teacher_weight_at,
+)
 
 __all__ = [
     "CHECKPOINT_FORMAT",
@@ -93,8 +101,12 @@ class EgoDepthConfig(TrainConfig):
     (:class:`learned.egodepth_network.EgoDepthNet`; its disparity scale is the crop width). ``rectify``:
     rectify events with the calibration folder's maps. ``max_time_offset_s``: the left / right
     synchronisation tolerance. ``loss_eps`` and ``loss_normalize`` go to the timestamp loss as for the flow
-    network. The flow-only fields must keep their defaults (``camera = "left"``, ``max_flow_px_per_bin``
-    unset, no validation files, no ``random_flip``, ``canvas_margin_px`` or teacher term).
+    network. ``teacher_files``, ``teacher_weight``, ``teacher_steps``: the depth teacher (one
+    ``cmax solve DATA --method stereo-egomotion --window-events num_events`` result per data file; its
+    weight falls linearly to 0 at ``teacher_steps``, as the flow network's teacher term):
+    :func:`learned.egodepth_loss.disparity_teacher_loss`, logged as ``teacher``. The flow-only fields must
+    keep their defaults (``camera = "left"``, ``max_flow_px_per_bin`` unset, no validation files, no
+    ``random_flip`` or ``canvas_margin_px``).
     """
 
     calib: str | None = None
@@ -145,8 +157,6 @@ class EgoDepthConfig(TrainConfig):
             bad("random_flip", "a mirrored sample is no longer a rectified stereo pair with these intrinsics")
         if getattr(self, "canvas_margin_px", 0):
             bad("canvas_margin_px", "is a flow-network setting (omit it)")
-        if getattr(self, "teacher_weight", 0) or getattr(self, "teacher_files", None):
-            bad("teacher_weight", "the teacher term is a flow-network setting (omit teacher_*)")
         if self.val_data is not None:
             bad("val_data", "validation during training is a flow-network feature (evaluate checkpoints with "
                             "cmax predict --model egodepth and cmax evaluate)")
@@ -260,6 +270,9 @@ def train_egodepth(config: EgoDepthConfig, data_files: str | os.PathLike | Seque
     if config.calib is None:
         raise ValueError("EgoDepthConfig.calib: the stereo calibration (camchain .yaml or its folder) is required "
                          "(cmax train --model egodepth --calib DIR)")
+    if config.teacher_weight > 0 and not config.teacher_files:
+        raise ValueError("EgoDepthConfig.teacher_weight > 0 needs teacher_files: one result file of `cmax solve DATA "
+                         "--method stereo-egomotion --window-events num_events` per data file (cmax train --teacher)")
     run_dir = Path(run_dir)
     arch = config.architecture()
     ckpt = check_resume(run_dir, resume, arch, config, CHECKPOINT_FORMAT)
@@ -269,8 +282,10 @@ def train_egodepth(config: EgoDepthConfig, data_files: str | os.PathLike | Seque
     dataset = StereoEventWindowDataset(data_files, left_cam, right_cam, num_events=config.num_events,
                                        crop=config.crop, num_bins=config.num_bins, seed=config.seed,
                                        random_crop=config.random_crop, random_start=config.random_start,
-                                       rectify=rectify, max_time_offset_s=config.max_time_offset_s)
+                                       rectify=rectify, max_time_offset_s=config.max_time_offset_s,
+                                       teacher_files=config.teacher_files if config.teacher_weight > 0 else None)
     model = build_egodepth_model(arch, seed=config.seed).to(device)
+    counter = {"step": 0 if ckpt is None else int(ckpt["step"])}  # the optimiser step a batch is for
 
     def step_terms(batch: dict) -> dict:
         batch = _to_device(batch, device)
@@ -278,16 +293,18 @@ def train_egodepth(config: EgoDepthConfig, data_files: str | os.PathLike | Seque
         out = model(torch.cat([batch["left"]["volume"], batch["right"]["volume"]], 0))
         out_left = {"disparity": [d[:n] for d in out["disparity"]], "pose": out["pose"][:n]}
         out_right = {"disparity": [d[n:] for d in out["disparity"]], "pose": out["pose"][n:]}
-        return _loss_fn(out_left, out_right, batch, config)
+        terms = _loss_fn(out_left, out_right, batch, config, counter["step"])
+        counter["step"] += 1
+        return terms
 
     cameras = {"left": _camera_dict(left_cam), "right": _camera_dict(right_cam), "calib": str(camchain.resolve())}
     return run_training(config, run_dir, ckpt, model, dataset, collate_stereo_windows, step_terms, CHECKPOINT_FORMAT,
                         arch, progress=progress, extra_state={"cameras": cameras})
 
 
-def _loss_fn(out_left, out_right, batch, config: EgoDepthConfig) -> dict:
+def _loss_fn(out_left, out_right, batch, config: EgoDepthConfig, step: int = 0) -> dict:
     """The training loss of a batch (a module-level hook, so tests can inject a bad batch)."""
-    return egodepth_loss(out_left, out_right, batch, config.num_bins, lambda_stereo=config.lambda_stereo,
+    terms = egodepth_loss(out_left, out_right, batch, config.num_bins, lambda_stereo=config.lambda_stereo,
                          lambda_consistency=config.lambda_consistency, lambda_smooth=config.lambda_smooth,
                          census_window=config.census_window, census_beta=config.census_beta,
                          charbonnier_eps=config.charbonnier_eps, smooth_eps=config.smooth_eps,
@@ -295,3 +312,11 @@ def _loss_fn(out_left, out_right, batch, config: EgoDepthConfig) -> dict:
                          dither_seed=config.seed, stereo_resolution=config.stereo_resolution,
                          lambda_outside=config.lambda_outside,
                          eps=config.loss_eps, normalize=config.loss_normalize, backend=config.backend)
+    if config.teacher_weight > 0:  # logged every step, weighted while its weight lasts
+        w = teacher_weight_at(config, step)
+        lt = disparity_teacher_loss(out_left, batch)
+        terms["teacher"] = lt.detach()
+        terms["teacher_weight"] = torch.tensor(w)
+        if w > 0:
+            terms["loss"] = terms["loss"] + w * lt
+    return terms

@@ -474,9 +474,10 @@ def _add_train(p: argparse.ArgumentParser) -> None:
                    help="--model egodepth: rectified stereo calibration (camchain .yaml or its folder, e.g. the "
                         "simulator's NAME_calib/); overrides the config's calib")
     p.add_argument("--teacher", nargs="+", default=None, metavar="RESULT.h5",
-                   help="--model flow: one result file of `cmax solve DATA --window-events N` per --data file (the "
-                        "CMax solver's flows, no ground truth) for the config's teacher term (teacher_weight, "
-                        "teacher_steps); overrides the config's teacher_files")
+                   help="one result file per --data file, no ground truth, for the config's teacher term "
+                        "(teacher_weight, teacher_steps); overrides the config's teacher_files. --model flow: "
+                        "`cmax solve DATA --window-events N` (the CMax solver's flows); --model egodepth: `cmax "
+                        "solve DATA --method stereo-egomotion --window-events N --calib C` (its stereo depth)")
     p.add_argument("--val", nargs=2, default=None, metavar=("DATA", "GT"),
                    help="validation sequence (*_data.hdf5 and its *_gt.hdf5): AEE after every checkpoint, in "
                         "validation.csv; overrides the config's val_data / val_gt")
@@ -516,8 +517,6 @@ def _run_train(args) -> int:
         if args.val is not None:
             config = dataclasses.replace(config, val_data=str(args.val[0]), val_gt=str(args.val[1]))
         if args.teacher is not None:
-            if args.model != "flow":
-                raise CliError("--teacher applies to --model flow")
             if len(args.teacher) != len(args.data):
                 raise CliError(f"--teacher needs one file per --data file ({len(args.data)}), got {len(args.teacher)}")
             config = dataclasses.replace(config, teacher_files=tuple(str(t) for t in args.teacher))

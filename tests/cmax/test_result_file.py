@@ -15,6 +15,7 @@ from cmax.result_file import (
     SolveResult,
     WindowRecord,
     read_result,
+    read_window_array,
     read_window_flow,
     summarize,
     write_result,
@@ -112,6 +113,11 @@ def test_read_without_flow_and_one_window(tmp_path):
     np.testing.assert_array_equal(read_window_flow(path, 2), src.flow_px_per_s[2])
     with pytest.raises(ResultFileError, match="window 4 outside"):
         read_window_flow(path, 4)
+    # any per-window array, one window only
+    np.testing.assert_array_equal(read_window_array(path, "patch_flow_px_per_s", 1),
+                                  src.extras["patch_flow_px_per_s"][1])
+    with pytest.raises(ResultFileError, match="missing key 'inverse_depth'"):
+        read_window_array(path, "inverse_depth", 0)
 
 
 def test_streaming_writer_fills_extras_of_windows_without_them(tmp_path):

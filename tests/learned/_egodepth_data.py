@@ -11,3 +11,31 @@ CROP = (48, 64)
 def small_stereo_sequence(folder, duration_s: float = 0.3, seed: int = 1) -> dict:
     """``simulate("outdoor_driving", ...)``'s paths: ``data``, ``gt``, ``calib_dir``, ``camchain`` ..."""
     return simulate("outdoor_driving", folder, duration_s=duration_s, seed=seed, progress=False, camera_scale=0.25)
+
+
+def depth_teacher_file(paths: dict, folder, num_events: int, seed: int = 0, flagged=(1,)):
+    """``(teacher file, the monocular file it was made from, inverse depth (K, H, W))``: ``cmax solve DATA
+    --method stereo-egomotion --window-events num_events`` of the small sequence (which barely moves: every
+    window is flagged and the file holds the monocular depth), rewritten with a known metric
+    ``inverse_depth`` (uniform 0.02-0.5 1/m, NaN at one pixel of window 0) and windows ``flagged`` set to
+    ``no_motion``, the others ``ok``."""
+    import dataclasses
+    from pathlib import Path
+
+    import numpy as np
+
+    from cmax.result_file import read_result, write_result
+    from scripts.cli import main
+
+    folder = Path(folder)
+    solved = folder / "solved.h5"
+    assert main(["solve", str(paths["data"]), "--method", "stereo-egomotion", "--window-events", str(num_events),
+                 "--calib", str(paths["calib_dir"]), "--out", str(solved), "--no-progress"]) == 0
+    r = read_result(solved)
+    k = len(r)
+    rho = np.random.default_rng(seed).uniform(0.02, 0.5, (k, *r.sensor_size)).astype(np.float32)
+    rho[0, 10, 20] = np.nan
+    status = tuple("no_motion" if i in flagged else "ok" for i in range(k))
+    extras = {key: v for key, v in r.extras.items() if key != "relative_inverse_depth"} | {"inverse_depth": rho}
+    teacher = write_result(folder / "teacher.h5", dataclasses.replace(r, status=status, extras=extras))
+    return teacher, solved, rho

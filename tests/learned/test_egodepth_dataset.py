@@ -15,7 +15,7 @@ from cmax.mvsec import MvsecData, MvsecFormatError, write_mvsec_data
 from eval.calibration import CalibrationError, read_camchain, write_camchain
 from learned.stereo_dataset import StereoEventWindowDataset, check_stereo_file, collate_stereo_windows
 from learned.train_egodepth import load_stereo_cameras
-from tests.learned._egodepth_data import CROP, small_stereo_sequence
+from tests.learned._egodepth_data import CROP, depth_teacher_file, small_stereo_sequence
 
 
 @pytest.fixture(scope="module")
@@ -150,3 +150,28 @@ def test_rectification_maps_are_applied(seq):
     moved = _dataset(seq, rectify=shift)[1]
     for cam in ("left", "right"):
         assert np.isclose(np.median(moved[cam]["x"].numpy() % 1.0), 0.25)
+
+
+def test_depth_teacher_follows_the_crop_and_skips_flagged_windows(seq, tmp_path):
+    paths, left, right = seq
+    teacher, solved, rho = depth_teacher_file(paths, tmp_path, 800)
+    with pytest.raises(ValueError, match="missing key 'inverse_depth' .*monocular relative_inverse_depth"):
+        _dataset(seq, teacher_files=[solved])
+    ds = _dataset(seq, random_crop=True, random_start=True, teacher_files=[teacher])
+    for i in range(len(ds)):
+        s = ds[i]
+        x0, y0 = s["left"]["crop_origin"].tolist()
+        want = left.fx * right.baseline_m * rho[i, y0:y0 + CROP[0], x0:x0 + CROP[1]]
+        got = s["teacher_disparity"].numpy()
+        assert got.shape == (1, *CROP)
+        if i == 1:  # flagged by the solver: no teacher
+            assert np.isnan(got).all()
+        else:
+            np.testing.assert_allclose(got[0], want, rtol=1e-6)  # NaN where the file has NaN
+    b = collate_stereo_windows([ds[0], ds[2]])
+    assert b["teacher_disparity"].shape == (2, 1, *CROP)
+    assert "teacher_disparity" not in collate_stereo_windows([_dataset(seq)[0]])
+    with pytest.raises(ValueError, match="2 teacher files for 1 data files"):
+        _dataset(seq, teacher_files=[teacher, teacher])
+    with pytest.raises(ValueError, match="num_events=900"):
+        _dataset(seq, num_events=900, teacher_files=[teacher])

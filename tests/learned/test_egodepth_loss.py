@@ -218,3 +218,46 @@ def test_consistency_uses_each_scales_own_principal_point_offset():
         for s, (_h, w) in enumerate(grids):
             want = lr_consistency_loss(dl[s], dr[s], 1.5 * w / 64).mean()
             assert terms[f"consistency_{s}"].item() == pytest.approx(want.item(), rel=1e-12), (res, s)
+
+
+def test_disparity_teacher_term_against_a_naive_loop_and_its_gradient():
+    from learned.egodepth_geometry import upsample_disparity
+    from learned.egodepth_loss import disparity_teacher_loss
+
+    rng = np.random.default_rng(5)
+    ol, b = _outputs(rng), _batch(5)
+    teacher = torch.tensor(rng.uniform(0.2, 1.2, size=(2, 1, 8, 8)))
+    teacher[0, 0, :4] = float("nan")  # no teacher in the top half of sample 0
+    b["teacher_disparity"] = teacher
+    got = disparity_teacher_loss(ol, b)
+    # naive: per scale, per event with a teacher value, |upsampled disparity - teacher| at its pixel
+    ev, offs = b["left"], b["left"]["offsets"].tolist()
+    per_scale = []
+    for d in ol["disparity"]:
+        full = upsample_disparity(d, (8, 8)).detach().numpy()
+        diffs = []
+        for s in range(2):
+            for i in range(offs[s], offs[s + 1]):
+                x, y = int(ev["x"][i]), int(ev["y"][i])
+                t = teacher[s, 0, y, x].item()
+                if np.isfinite(t):
+                    diffs.append(abs(full[s, 0, y, x] - t))
+        per_scale.append(np.mean(diffs))
+    assert got.item() == pytest.approx(np.mean(per_scale), rel=1e-12)
+    assert len(diffs) < 40  # some events had no teacher
+    # float64 gradcheck in the disparities (away from the |.| kink: the teacher is offset from them)
+    fine = ol["disparity"][1].detach().clone().requires_grad_(True)
+    coarse = ol["disparity"][0].detach()
+
+    def f(d):
+        return disparity_teacher_loss({"disparity": [coarse, d], "pose": ol["pose"]}, b)
+
+    assert torch.autograd.gradcheck(f, (fine,), eps=1e-6, atol=1e-6)
+    # the teacher's own disparity at every scale gives zero; no teacher anywhere gives zero
+    exact = {"disparity": [torch.nan_to_num(teacher, 0.0)], "pose": ol["pose"]}
+    assert disparity_teacher_loss(exact, b).item() == 0.0
+    assert disparity_teacher_loss(ol, {**b, "teacher_disparity": torch.full_like(teacher, float("nan"))}).item() == 0
+    with pytest.raises(KeyError, match="teacher_disparity"):
+        disparity_teacher_loss(ol, _batch(5))
+    with pytest.raises(ValueError, match="teacher_disparity has shape"):
+        disparity_teacher_loss(ol, {**b, "teacher_disparity": teacher[:, :, :4]})

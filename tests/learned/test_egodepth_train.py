@@ -13,7 +13,7 @@ from learned.predict import predict
 from learned.predict_egodepth import predict_egodepth
 from learned.train import KNOWN_FORMATS, CheckpointError, TrainConfig, load_checkpoint, train
 from learned.train_egodepth import CHECKPOINT_FORMAT, EgoDepthConfig, load_egodepth_checkpoint, train_egodepth
-from tests.learned._egodepth_data import CROP, small_stereo_sequence
+from tests.learned._egodepth_data import CROP, depth_teacher_file, small_stereo_sequence
 
 # 5177 left events: 6 samples of 800, 3 batches of 2 per epoch: 4 steps cross an epoch boundary
 BASE = {"num_events": 800, "crop": CROP, "num_bins": 5, "batch_size": 2, "steps": 4, "checkpoint_every": 2,
@@ -118,6 +118,25 @@ def test_config_checks(seq, tmp_path):
     c = EgoDepthConfig.from_toml(path)
     assert (c.lambda_consistency, c.calib, c.lambda_smooth) == (0.3, "x", 0.2)
     assert EgoDepthConfig.from_dict(c.to_dict()) == c
+
+
+def test_depth_teacher_term_is_logged_and_weighted_while_it_lasts(seq, cfg, tmp_path):
+    teacher, _, _ = depth_teacher_file(seq, tmp_path, BASE["num_events"])
+    c = dataclasses.replace(cfg, steps=3, teacher_files=(str(teacher),), teacher_weight=2.0, teacher_steps=2)
+    summary = train_egodepth(c, seq["data"], tmp_path / "run", progress=False)
+    rows = _rows(tmp_path / "run" / "metrics.csv")
+    col = {name: i for i, name in enumerate(rows[0])}
+    weights = [float(r[col["teacher_weight"]]) for r in rows[1:]]
+    assert weights == [2.0, 1.0, 0.0]  # falling linearly to 0 at teacher_steps
+    for r, w in zip(rows[1:], weights, strict=True):
+        base = sum(lam * float(r[col[t]]) for t, lam in (("temporal", 1.0), ("stereo", 1.0), ("consistency", 0.1),
+                                                        ("smoothness", 0.2)))
+        assert float(r[col["teacher"]]) > 0
+        assert float(r[col["loss"]]) == pytest.approx(base + w * float(r[col["teacher"]]), rel=1e-5)
+    assert summary["steps"] == 3
+    with pytest.raises(ValueError, match="teacher_weight > 0 needs teacher_files"):
+        train_egodepth(dataclasses.replace(cfg, teacher_weight=1.0, teacher_steps=5), seq["data"], tmp_path / "x",
+                       progress=False)
 
 
 def test_dataloader_workers_give_the_same_run(straight, seq, cfg, tmp_path):
