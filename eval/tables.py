@@ -46,6 +46,7 @@ __all__ = [
     "egomotion_table",
     "flow_table",
     "load_results",
+    "results_tables",
     "tables_from_dirs",
     "write_text_atomic",
 ]
@@ -353,14 +354,22 @@ def tables_from_dirs(dirs: Iterable, fmt: str = "markdown", include_published: b
                      allow_mixed_protocols: bool = False) -> str:
     """Everything ``cmax tables DIR [DIR ...]`` prints: the flow table, then the egomotion and depth
     tables when any folder holds such results (published rows optional)."""
-    res = load_results(dirs, allow_mixed_protocols=allow_mixed_protocols)
+    return results_tables(load_results(dirs, allow_mixed_protocols=allow_mixed_protocols), fmt, include_published)
+
+
+def results_tables(res: Results, fmt: str = "markdown", include_published: bool = False,
+                   sequences: Sequence[str] | None = None) -> str:
+    """The flow table, then the egomotion and depth tables where ``res`` holds such results, with the
+    paper's columns or, given ``sequences`` (e.g. simulated ones), those sequences as the columns of
+    all three (``cmax tables --sequences``, the demo's tables)."""
+    cols = {} if sequences is None else {"sequences": tuple(sequences)}
     parts = []
     if res.flow or include_published:
-        parts.append(flow_table(res.flow, fmt, include_published))
+        parts.append(flow_table(res.flow, fmt, include_published, **cols))
     if res.egomotion:
-        parts.append(egomotion_table(res.egomotion, fmt, include_published))
+        parts.append(egomotion_table(res.egomotion, fmt, include_published, **cols))
     if res.depth:
-        parts.append(depth_table(res.depth, fmt, include_published))
+        parts.append(depth_table(res.depth, fmt, include_published, **cols))
     return "\n".join(parts)
 
 

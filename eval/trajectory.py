@@ -141,7 +141,10 @@ def save_trajectory_comparison_figure(path: str | os.PathLike, gt_xyz, estimates
         for ax, (i, j) in zip(axes[:2], ((0, 1), (0, 2)), strict=True):
             ax.plot(est[:, i], est[:, j], "--", color=color, lw=1.2, label=label)
         axes[2].plot(t - t_ref, np.linalg.norm(est - origin, axis=1), "--", color=color, lw=1.2, label=label)
-        summary.append(f"{label}: end {np.linalg.norm(est[-1] - gt[min(len(gt), len(est)) - 1]):.3g} m from GT")
+        # the GT position at the estimate's last time (by sample index where either has no times)
+        j = int(np.argmin(np.abs(t_gt - t[-1]))) if (t_gt_s is not None and t_s is not None) else \
+            min(len(gt), len(est)) - 1
+        summary.append(f"{label}: end {np.linalg.norm(est[-1] - gt[j]):.3g} m from GT")
     for ax, (i, j) in zip(axes[:2], ((0, 1), (0, 2)), strict=True):
         ax.set_xlabel(f"{'xyz'[i]} [m]")
         ax.set_ylabel(f"{'xyz'[j]} [m]")

@@ -54,7 +54,7 @@ from cmax.result_file import ResultFileError, read_result, summarize
 from cmax.stereo import DEPTH_METHODS
 from eval.evaluate import EvaluationError, evaluate_flow
 from eval.protocols import PROTOCOLS
-from eval.tables import FLOW_SEQUENCES, TableError, flow_table, load_results, tables_from_dirs, write_text_atomic
+from eval.tables import FLOW_SEQUENCES, TableError, load_results, results_tables, tables_from_dirs, write_text_atomic
 
 __all__ = ["COMMANDS", "CliError", "build_parser", "main"]
 
@@ -388,14 +388,14 @@ def _add_tables(p: argparse.ArgumentParser) -> None:
     p.add_argument("--allow-mixed-protocols", action="store_true",
                    help="tabulate results evaluated under different protocols")
     p.add_argument("--sequences", nargs="+", default=None, metavar="SEQ",
-                   help="flow table columns instead of the paper's four (e.g. simulated sequences); "
-                        "prints the flow table only")
+                   help="table columns instead of the paper's (e.g. simulated sequences): the flow table, and "
+                        "the egomotion and depth tables where the folders hold such results")
 
 
 def _run_tables(args) -> int:
     res = load_results(args.dirs, allow_mixed_protocols=args.allow_mixed_protocols)
     if args.sequences:
-        text = flow_table(res.flow, args.format, args.published, sequences=tuple(args.sequences))
+        text = results_tables(res, args.format, args.published, sequences=args.sequences)
     else:
         text = tables_from_dirs(args.dirs, args.format, args.published,
                                 allow_mixed_protocols=args.allow_mixed_protocols)
@@ -652,6 +652,53 @@ def _run_demo(args) -> int:
     return 0
 
 
+# -- trajectory -------------------------------------------------------------------------------------------
+
+def _add_trajectory(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--gt", required=True, metavar="GT", help="*_gt.hdf5 with the camera poses (davis/left/pose)")
+    p.add_argument("--pred", required=True, nargs="+", metavar="LABEL=RESULT.h5",
+                   help="egomotion result files (cmax solve --method egomotion|stereo-egomotion, cmax predict "
+                        "--model egodepth, cmax baseline), each as LABEL=FILE (or FILE: labelled by its name); "
+                        "append :gt to rescale a monocular result's translations to the GT lengths "
+                        "(LABEL=FILE:gt)")
+    p.add_argument("--out", required=True, metavar="FIG.png", help="figure to write")
+    p.add_argument("--title", default=None, help="figure title")
+
+
+def _run_trajectory(args) -> int:
+    from eval.figures import FigureError
+    from eval.mvsec_gt import MvsecGTError
+    from eval.trajectory import compare_trajectories, trajectory_from_result
+
+    results = {}
+    for spec in args.pred:
+        label, sep, rest = spec.partition("=")
+        if not sep:
+            label, rest = Path(spec).stem, spec
+        scale = "metric"
+        if rest.endswith(":gt"):
+            rest, scale = rest[:-3], "gt"
+        if not label or not rest:
+            raise CliError(f"--pred {spec!r}: expected LABEL=RESULT.h5")
+        if label in results:
+            raise CliError(f"--pred: label {label!r} given twice")
+        if not Path(rest).is_file():
+            raise CliError(f"--pred {spec!r}: {rest}: no such file")
+        results[label] = (rest, scale)
+    try:
+        out = compare_trajectories(args.gt, results, args.out, args.title)
+        for label, (path, scale) in results.items():
+            gt_xyz, est, _ = trajectory_from_result(path, args.gt, scale)
+            drift = float(np.linalg.norm(est[-1] - gt_xyz[-1]))
+            length = float(np.sum(np.linalg.norm(np.diff(gt_xyz, axis=0), axis=1)))
+            print(f"cmax trajectory: {label}: {est.shape[0]} poses, end point {drift:.3f} m from the GT "
+                  f"({length:.3f} m of GT path)")
+    except (FigureError, MvsecGTError, ResultFileError, ValueError) as exc:
+        raise CliError(str(exc)) from exc
+    print(f"cmax trajectory: -> {out}")
+    return 0
+
+
 # -- the command table ------------------------------------------------------------------------------------
 
 COMMANDS = [
@@ -667,6 +714,8 @@ COMMANDS = [
      _run_predict),
     ("baseline", "constant-depth / zero-rotation / mean-translation baseline on a result's windows",
      _add_baseline, _run_baseline),
+    ("trajectory", "trajectories from concatenated window poses (GT and egomotion results) in one figure",
+     _add_trajectory, _run_trajectory),
 ]
 """``(name, one-line help, add_arguments(parser), run(args) -> exit status)`` of each subcommand."""
 

@@ -254,17 +254,10 @@ def _has_right_events(data) -> bool:
 
 
 def _tables(out: Path, names: list[str]) -> str:
-    from eval.tables import depth_table, egomotion_table, flow_table, load_results, write_text_atomic
+    from eval.tables import load_results, results_tables, write_text_atomic
 
     res = load_results([out / "eval"])
-    parts = {fmt: [flow_table(res.flow, fmt, sequences=tuple(names))] for fmt in ("markdown", "latex")}
-    if res.egomotion:
-        for fmt in parts:
-            parts[fmt].append(egomotion_table(res.egomotion, fmt, sequences=tuple(names)))
-    if res.depth:
-        for fmt in parts:
-            parts[fmt].append(depth_table(res.depth, fmt, sequences=tuple(names)))
-    text = {fmt: "\n".join(p) for fmt, p in parts.items()}
+    text = {fmt: results_tables(res, fmt, sequences=names) for fmt in ("markdown", "latex")}
     write_text_atomic(out / "tables.md", text["markdown"])
     write_text_atomic(out / "tables.tex", text["latex"])
     return text["markdown"]

@@ -14,6 +14,7 @@ from eval.tables import (
     egomotion_table,
     flow_table,
     load_results,
+    results_tables,
     tables_from_dirs,
     write_text_atomic,
 )
@@ -103,6 +104,11 @@ def test_load_results_and_tables_from_dirs(tmp_path):
     assert "| dt = 1 frame | cmax | - | - | 0.60 | 0.1 |" in text
     assert "| dt = 1 frame | net | - | - | 0.90 | 1.0 |" in text
     assert "ARPE (deg)" in text and "10 m" in text
+    # other columns (simulated sequences): all three tables take them
+    text = results_tables(res, "markdown", sequences=["indoor_flying1"])
+    assert "| dt = 1 frame | net | 0.90 | 1.0 |" in text
+    assert "| net | 9.00 | 0.01000 |" in text and "| net | 2.00 | 3.00 | 4.00 |" in text
+    assert "outdoor_day1" not in text
 
 
 def test_load_results_errors(tmp_path):

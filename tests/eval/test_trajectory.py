@@ -68,3 +68,23 @@ def test_comparison_figure_is_written(seq, tmp_path):
                                tmp_path / "fig" / "trajectory.png", title="test")
     assert out.read_bytes()[:8] == PNG and out.stat().st_size > 10_000
     assert sorted(p.name for p in out.parent.iterdir()) == ["trajectory.png"]  # no temporary left
+
+
+def test_cli_trajectory(seq, tmp_path, capsys):
+    from scripts.cli import main
+
+    exact = _gt_result(seq, tmp_path / "exact.h5")
+    double = _gt_result(seq, tmp_path / "double.h5", v_scale=2.0)
+    out = tmp_path / "t.png"
+    assert main(["trajectory", "--gt", str(seq["gt"]), "--pred", f"exact={exact}", f"scaled={double}:gt",
+                 str(double), "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert out.read_bytes()[:8] == PNG
+    assert "exact: " in text and "end point 0.000 m from the GT" in text
+    lines = {line.split(":")[1].strip(): line for line in text.splitlines() if " poses, " in line}
+    assert "end point 0.000 m" in lines["scaled"]  # GT scale undoes the doubled speed
+    assert "end point 0.000 m" not in lines["double"]  # labelled by the file name, metric: twice too far
+    for bad, why in ((["x=" + str(tmp_path / "none.h5")], "no such file"), ([f"a={exact}", f"a={double}"], "twice"),
+                     (["=" + str(exact)], "expected LABEL=RESULT.h5")):
+        assert main(["trajectory", "--gt", str(seq["gt"]), "--pred", *bad, "--out", str(out)]) != 0
+        assert why in capsys.readouterr().err

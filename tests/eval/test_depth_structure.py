@@ -1,0 +1,51 @@
+"""benchmarks/depth_structure.py: the per-window depth-structure figures on results made from the GT."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cmax.mvsec import MvsecData
+from cmax.result_file import ResultWriter, WindowRecord
+from eval.mvsec_gt import MvsecGT
+from tests.learned._egodepth_data import small_stereo_sequence
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
+from depth_structure import depth_structure, main  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def seq(tmp_path_factory):
+    return small_stereo_sequence(tmp_path_factory.mktemp("sim"))
+
+
+def _depth_result(seq, path, fn):
+    """A result on the frame windows whose depth_m is ``fn(GT depth frame nearest the window's start)``."""
+    with MvsecData(seq["data"], "left") as d:
+        windows, size = d.frame_windows(1), d.sensor_size
+    gt = MvsecGT(seq["gt"])
+    with ResultWriter(path, len(windows), size, {"method": "test"}, {"depth_m": (size, np.float32)}) as w:
+        for k, (t0, t1, e0, e1) in enumerate(windows):
+            g = gt.depth(int(np.argmin(np.abs(gt.depth_ts - t0))))
+            depth = np.nan_to_num(fn(g), nan=1e3, posinf=1e3).astype(np.float32)
+            w.write(k, WindowRecord(t0, t1, np.zeros((2, *size), np.float32), np.nan, np.nan, 0.0, 0, e1 - e0,
+                                    "ok", e0, e1, {"depth_m": depth}))
+    return path
+
+
+def test_exact_doubled_and_constant_depths(seq, tmp_path, capsys):
+    exact = depth_structure(seq["data"], seq["gt"], _depth_result(seq, tmp_path / "a.h5", lambda g: g))
+    assert exact["windows"] > 3
+    assert exact["corr"] == pytest.approx(1.0) and exact["error"] == pytest.approx(0.0, abs=1e-5)
+    assert exact["oracle_scale"] == pytest.approx(0.0, abs=1e-5) and exact["oracle_constant"] > 0.1
+    double = depth_structure(seq["data"], seq["gt"], _depth_result(seq, tmp_path / "b.h5", lambda g: 2 * g))
+    assert double["corr"] == pytest.approx(1.0) and double["oracle_scale"] == pytest.approx(0.0, abs=1e-5)
+    assert double["error"] > double["oracle_constant"]  # all structure, wrong scale
+    const = depth_structure(seq["data"], seq["gt"], _depth_result(seq, tmp_path / "c.h5",
+                                                                  lambda g: np.full_like(g, 5.0)))
+    assert np.isnan(const["corr"]) and const["oracle_scale"] == pytest.approx(const["oracle_constant"], rel=1e-6)
+    assert main([str(seq["data"]), str(seq["gt"]), str(tmp_path / "a.h5")]) == 0
+    assert "| 1.00 | 0.00 m |" in capsys.readouterr().out
