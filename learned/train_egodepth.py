@@ -33,6 +33,14 @@ landscape; numbers in the closing notes of the learned-egodepth issue):
   AEE 1.3-1.7 px, ARRE 0.001-0.004 rad), but neither learned usable depth: seed 0 reached a log-depth
   correlation of 0.54 at three times the true distance (ARPE 22 deg), seed 1 none. No run beat the
   baselines of ``cmax baseline`` (ARPE 0.26 deg, ARRE 0.00095 rad on the nearly straight drive).
+* with a depth teacher as well (``teacher_files`` from ``cmax solve --method stereo-egomotion
+  --window-events 7500``; :func:`learned.egodepth_loss.disparity_teacher_loss`), 600 steps:
+  - teacher weight 1: the teacher term stayed at 0.4-0.5 px, about what a constant per sample scores
+    (0.44 px), and the held-out depth was far too far (25 m error at 10 m);
+  - weight 10 (falling to 5; ``learned/checkpoints/egodepth_quarter_sim.toml``), seeds 0 and 1: the
+    term fell to 0.28-0.30 px. Held out: error at 10 m 1.51 and 1.38 m (baseline 12.0 m, classical
+    solver 1.08 m), log-depth correlation 0.81 and 0.66 per window. ARPE stayed at 49 deg.
+  The kept checkpoint and its table are in ``learned/checkpoints/README.md``.
 
 Checkpoints: format :data:`CHECKPOINT_FORMAT` (``"cmax-egodepth-checkpoint-v1"``), with the training
 cameras (``cameras``: left and right ``fx, fy, cx, cy, baseline_m``) so that prediction can turn

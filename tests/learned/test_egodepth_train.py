@@ -143,3 +143,21 @@ def test_dataloader_workers_give_the_same_run(straight, seq, cfg, tmp_path):
     summary, _ = straight
     s = train_egodepth(dataclasses.replace(cfg, num_workers=2, steps=2), seq["data"], tmp_path, progress=False)
     assert s["losses"] == summary["losses"][:2]
+
+
+def test_kept_checkpoint_matches_its_recipe():
+    from pathlib import Path
+
+    import learned
+    from learned.train_egodepth import egodepth_model_from_checkpoint
+
+    folder = Path(learned.__file__).resolve().parent / "checkpoints"
+    ckpt = load_egodepth_checkpoint(folder / "egodepth_quarter_sim.pt")
+    recipe = EgoDepthConfig.from_toml(folder / "egodepth_quarter_sim.toml")
+    assert ckpt["arch"] == recipe.architecture() and ckpt["step"] == recipe.steps
+    saved = {k: v for k, v in ckpt["config"].items() if k not in ("teacher_files", "calib")}
+    assert saved == {k: v for k, v in recipe.to_dict().items() if k not in ("teacher_files", "calib")}
+    assert ckpt["cameras"]["right"]["baseline_m"] > 0 and ckpt["cameras"]["left"]["sensor_size"] == [130, 173]
+    model = egodepth_model_from_checkpoint(ckpt)
+    out = model(torch.zeros(1, recipe.num_bins, 64, 64))
+    assert out["pose"].shape == (1, 6) and out["disparity"][-1].shape == (1, 1, 64, 64)
