@@ -18,16 +18,23 @@ On the embedded default (no download), for each demo sequence (a small simulated
    printed and written as ``OUT/tables.md`` and ``OUT/tables.tex``, and a side-by-side flow figure per
    sequence
    (``OUT/figures/``);
-5. ``cmax solve`` on the bundled real DAVIS 346 recording (no ground truth; 30 ms windows, each solved
+5. the egomotion + depth network (``learned/checkpoints/egodepth_quarter_sim.pt``) on a held-out
+   half-scale drive (:data:`EGODEPTH_SEQUENCES`, the scale it was trained at), dt = 1, beside the
+   classical stereo solver (``cmax solve --method stereo-egomotion``) and ``cmax baseline``'s
+   mean-depth / mean-velocity baseline (from the training statistics kept beside the checkpoint); its
+   column in the three tables;
+6. ``cmax solve`` on the bundled real DAVIS 346 recording (no ground truth; 30 ms windows, each solved
    on the 2,000 events centred on it): the loss reduction and a figure of the images of warped events
    before / after.
 
 Every step is one ``cmax`` subcommand run in-process (:func:`scripts.cli.main`), so the tables are what
-``cmax evaluate`` computes. ``--quick`` runs shorter sequences (1 s and 0.8 s instead of 4 s and 3 s;
-on 2 cores about 1.5 minutes instead of 5.5). ``--mvsec DIR`` runs steps 1-4 on a real MVSEC folder
-instead (``outdoor_day1``, ``indoor_flying1``-``3``: ``<seq>_data.hdf5``, ``<seq>_gt.hdf5`` and the
-calibration folder ``<scene>_calib/`` or ``<seq>_calib/`` holding ``camchain-*.yaml`` for the egomotion
-solver), with a message naming whatever is missing.
+``cmax evaluate`` computes; the baseline alone is :func:`eval.baselines.egodepth_baseline` (what
+``cmax baseline`` runs) on the stored training statistics, as the demo does not simulate the training
+drives. ``--quick`` runs shorter sequences (1 s, 0.8 s and 1 s instead of 4 s, 3 s and 3 s).
+``--mvsec DIR`` runs steps 1-4 on a real MVSEC folder instead (``outdoor_day1``,
+``indoor_flying1``-``3``: ``<seq>_data.hdf5``, ``<seq>_gt.hdf5`` and the calibration folder
+``<scene>_calib/`` or ``<seq>_calib/`` holding ``camchain-*.yaml`` for the egomotion solver), with a
+message naming whatever is missing.
 
 Results go under ``OUT/runs/<seq>/`` (result files) and ``OUT/eval/<seq>/<method>_dt<k>/`` (``metrics.json``
 and figures). A rerun recomputes them from the cached sequences; the solvers, the network and the
@@ -44,7 +51,8 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-__all__ = ["DEMO_SEQUENCES", "MVSEC_SEQUENCES", "DemoError", "DemoSequence", "default_checkpoint", "run_demo"]
+__all__ = ["DEMO_SEQUENCES", "EGODEPTH_SEQUENCES", "MVSEC_SEQUENCES", "DemoError", "DemoSequence", "default_checkpoint",
+           "default_egodepth_checkpoint", "run_demo"]
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 REAL_RECORDING = REPO_ROOT / "tests" / "data" / "davis346_sample.npz"
@@ -55,10 +63,12 @@ METHOD_EGO = "CMax egomotion"
 METHOD_STEREO = "CMax stereo egomotion"
 METHOD_NET = "network (EV-FlowNet quarter)"
 METHOD_ZERO = "zero flow (reference)"
+METHOD_EGODEPTH = "network (egomotion + depth, quarter)"
+METHOD_BASELINE = "baseline (mean training depth and velocity)"
 
 #: The tables' row order: evaluation folders are ``<slug>_dt<k>``, sorted.
-_SLUGS = {METHOD_ZERO: "0_zero", METHOD_PATCH: "1_patch", METHOD_EGO: "2_egomotion", METHOD_STEREO: "2_stereo",
-          METHOD_NET: "3_network"}
+_SLUGS = {METHOD_ZERO: "0_zero", METHOD_BASELINE: "0_baseline", METHOD_PATCH: "1_patch", METHOD_EGO: "2_egomotion",
+          METHOD_STEREO: "2_stereo", METHOD_NET: "3_network", METHOD_EGODEPTH: "3_egodepth"}
 
 
 class DemoError(ValueError):
@@ -85,6 +95,13 @@ DEMO_SEQUENCES = {
 }
 """The embedded default: the sequences of the full demo and of ``--quick``."""
 
+EGODEPTH_SEQUENCES = {
+    "full": DemoSequence("outdoor_driving", 23, 3.0, "sim_outdoor_driving_half", 0.5),
+    "quick": DemoSequence("outdoor_driving", 23, 1.0, "sim_outdoor_driving_half", 0.5),
+}
+"""The egomotion + depth network's sequence: a half-scale drive, as the kept checkpoint's training drives
+(seeds 20-22; learned/checkpoints/README.md), held out from them."""
+
 MVSEC_SEQUENCES = ("outdoor_day1", "indoor_flying1", "indoor_flying2", "indoor_flying3")
 """The sequences ``--mvsec`` evaluates (those of the paper's flow table)."""
 
@@ -94,6 +111,12 @@ def default_checkpoint() -> Path:
     import learned
 
     return Path(learned.__file__).resolve().parent / "checkpoints" / "flownet_quarter_sim.pt"
+
+
+def default_egodepth_checkpoint() -> Path:
+    """The egomotion + depth network kept in the repository, beside its training statistics
+    (``egodepth_quarter_sim_training_stats.json``: the baseline's mean depth and velocity)."""
+    return default_checkpoint().with_name("egodepth_quarter_sim.pt")
 
 
 def _say(message: str) -> None:
@@ -242,6 +265,52 @@ def _run_sequence(name: str, paths: dict, out: Path, checkpoint: Path, jobs: int
     return results
 
 
+def _baseline_result(like: Path, stats_path: Path, calib: Path, out: Path) -> Path:
+    """``cmax baseline`` on the windows of ``like`` from the training statistics kept beside the checkpoint
+    (the demo does not simulate the training drives)."""
+    import numpy as np
+
+    from cmax.camera import PinholeCamera
+    from cmax.result_file import read_result, write_result
+    from eval.baselines import TrainingStatistics, egodepth_baseline
+    from eval.calibration import find_camchain, read_camchain
+
+    try:
+        doc = json.loads(stats_path.read_text(encoding="utf-8"))
+        stats = TrainingStatistics(float(doc["mean_depth_m"]), np.asarray(doc["mean_velocity_m_per_s"], np.float64),
+                                   int(doc["n_depth_pixels"]), int(doc["n_pose_pairs"]))
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise DemoError(f"{stats_path}: the training statistics of the egodepth baseline cannot be read ({exc})") \
+            from exc
+    camera = PinholeCamera.from_calibration(read_camchain(find_camchain(calib)).left)
+    return write_result(out, egodepth_baseline(read_result(like), stats, camera))
+
+
+def _run_egodepth(name: str, paths: dict, out: Path, checkpoint: Path, jobs: int, progress: bool,
+                  all_windows: bool, figures: int) -> dict:
+    """The egomotion + depth network beside the classical stereo solver and the baseline, dt = 1."""
+    runs = out / "runs" / name
+    runs.mkdir(parents=True, exist_ok=True)
+    quiet = [] if progress else ["--no-progress"]
+    data = str(paths["data"])
+    results = {(METHOD_STEREO, 1): runs / "stereo_dt1.h5", (METHOD_EGODEPTH, 1): runs / "egodepth_dt1.h5"}
+    _cmax(["solve", data, "--dt", "1", "--method", "stereo-egomotion", "--calib", str(paths["calib"]), "--jobs",
+           str(jobs), "--out", str(results[(METHOD_STEREO, 1)]), "--overwrite", *quiet],
+          f"the stereo egomotion solver on {name}")
+    results[(METHOD_EGODEPTH, 1)].unlink(missing_ok=True)
+    _cmax(["predict", "--model", "egodepth", "--checkpoint", str(checkpoint), "--data", data, "--dt", "1",
+           "--out", str(results[(METHOD_EGODEPTH, 1)]), "--full-sensor", "--calib", str(paths["calib"]), *quiet],
+          f"the egomotion + depth network on {name}")
+    stats = checkpoint.with_name(checkpoint.stem + "_training_stats.json")
+    results[(METHOD_BASELINE, 1)] = _baseline_result(results[(METHOD_EGODEPTH, 1)], stats, paths["calib"],
+                                                     runs / "baseline_dt1.h5")
+    _say(f"  baseline -> {results[(METHOD_BASELINE, 1)]}")
+    for (method, dt), pred in results.items():
+        _evaluate(name, paths, pred, dt, method, out / "eval" / name / f"{_SLUGS[method]}_dt{dt}", progress,
+                  all_windows, figures)
+    return results
+
+
 def _has_right_events(data) -> bool:
     """Whether the MVSEC file holds right-camera events (the stereo solver's input)."""
     from cmax.mvsec import MvsecData, MvsecFormatError
@@ -293,7 +362,8 @@ def _real_recording(out: Path, jobs: int, progress: bool) -> None:
 def run_demo(out: str | Path = "demo_out", *, quick: bool = False, mvsec: str | Path | None = None,
              checkpoint: str | Path | None = None, jobs: int = 2, progress: bool = True,
              all_windows: bool = False, real: bool = True, figures: int = 1,
-             sequences: tuple[DemoSequence, ...] | None = None) -> dict:
+             sequences: tuple[DemoSequence, ...] | None = None,
+             egodepth_sequence: DemoSequence | None = None) -> dict:
     """Run the demo (see the module docstring); returns ``{"tables": markdown text, "sequences": [...],
     "out": folder, "seconds": wall time}``.
 
@@ -308,6 +378,8 @@ def run_demo(out: str | Path = "demo_out", *, quick: bool = False, mvsec: str | 
         figures: example figures per ``cmax evaluate`` run.
         sequences: simulated sequences instead of :data:`DEMO_SEQUENCES` (cached under
             ``OUT/cache/custom``).
+        egodepth_sequence: the egomotion + depth network's sequence (default
+            :data:`EGODEPTH_SEQUENCES` for the simulated default; none with ``sequences`` or ``mvsec``).
     """
     start = time.perf_counter()
     out = Path(out)
@@ -329,12 +401,24 @@ def run_demo(out: str | Path = "demo_out", *, quick: bool = False, mvsec: str | 
         cache.mkdir(parents=True, exist_ok=True)
         _say(f"cmax demo ({plan}): simulated sequences in {cache}")
         inputs = [(seq.name, _cached_sequence(seq, cache, progress)) for seq in seqs]
+    ego = None
+    if mvsec is None:
+        ego = egodepth_sequence if egodepth_sequence is not None else (
+            EGODEPTH_SEQUENCES[plan] if sequences is None else None)
+        if ego is not None and ego.name in {name for name, _ in inputs}:
+            raise DemoError(f"egodepth_sequence {ego.name!r} has the name of a flow sequence")
     shutil.rmtree(out / "eval", ignore_errors=True)  # the tables hold exactly this run's evaluations
     figures_written = []
     for name, paths in inputs:
         _say(f"cmax demo: {name}")
         results = _run_sequence(name, paths, out, checkpoint, jobs, progress, all_windows, figures)
         figures_written += _comparison_figures(out, name, paths, results)
+    if mvsec is None and ego is not None:
+        _say(f"cmax demo: {ego.name} (the egomotion + depth network)")
+        ego_paths = _cached_sequence(ego, cache, progress)
+        _run_egodepth(ego.name, ego_paths, out, default_egodepth_checkpoint(), jobs, progress, all_windows,
+                      figures)
+        inputs.append((ego.name, ego_paths))
     if real and mvsec is None:
         _real_recording(out, jobs, progress)
     table = _tables(out, [name for name, _ in inputs])

@@ -13,7 +13,9 @@ from eval.simulator import simulate
 from learned.train import TrainConfig, train
 from scripts.cli import main
 from scripts.demo import (
+    METHOD_BASELINE,
     METHOD_EGO,
+    METHOD_EGODEPTH,
     METHOD_NET,
     METHOD_PATCH,
     METHOD_STEREO,
@@ -79,6 +81,31 @@ def test_demo_tables_hold_every_method_on_every_sequence(demo_run):
     assert sorted(p.name for p in (out / "figures").glob("*.png")) == sorted(
         f"{s}_dt{d}_comparison.png" for s in ("tiny_indoor", "tiny_driving") for d in (1, 4))
     assert first["sequences"] == ["tiny_indoor", "tiny_driving"]
+
+
+def test_demo_runs_the_egodepth_network_beside_the_stereo_solver_and_the_baseline(checkpoint, tmp_path):
+    ego = DemoSequence("outdoor_driving", 23, 0.3, "tiny_half", camera_scale=0.5)
+    res = run_demo(tmp_path, checkpoint=checkpoint, jobs=1, progress=False, real=False, sequences=SEQS[:1],
+                   figures=0, egodepth_sequence=ego)
+    assert res["sequences"] == ["tiny_indoor", "tiny_half"]
+    metrics = _metrics(tmp_path)
+    for key in ("0_baseline_dt1", "2_stereo_dt1", "3_egodepth_dt1"):
+        m = metrics[f"tiny_half/{key}/metrics.json"]
+        assert m["sequence"] == "tiny_half" and m["sequence_metrics"]["n_windows"] > 0
+    net = metrics["tiny_half/3_egodepth_dt1/metrics.json"]
+    base = metrics["tiny_half/0_baseline_dt1/metrics.json"]
+    assert "egomotion" in net and "depth" in net and "egomotion" in base and "depth" in base
+    md = (tmp_path / "tables.md").read_text()
+    assert METHOD_EGODEPTH in md and METHOD_BASELINE in md and "tiny_half 10 m" in md
+    assert f"{net['depth']['10']:.2f}" in md and f"{base['egomotion']['arpe_deg']:.2f}" in md
+    # the baseline is the kept training statistics': 18.9 m everywhere
+    from cmax.result_file import read_result
+
+    depth = read_result(tmp_path / "runs" / "tiny_half" / "baseline_dt1.h5").extras["depth_m"]
+    assert float(depth.min()) == pytest.approx(18.877, abs=1e-3) == float(depth.max())
+    with pytest.raises(DemoError, match="has the name of a flow sequence"):
+        run_demo(tmp_path / "o", checkpoint=checkpoint, progress=False, real=False, sequences=SEQS[:1],
+                 egodepth_sequence=DemoSequence("outdoor_driving", 23, 0.3, "tiny_indoor", camera_scale=0.5))
 
 
 def test_demo_rerun_reuses_the_cache_with_identical_numbers(demo_run, checkpoint, capsys):
