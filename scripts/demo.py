@@ -68,7 +68,7 @@ METHOD_BASELINE = "baseline (mean training depth and velocity)"
 
 #: The tables' row order: evaluation folders are ``<slug>_dt<k>``, sorted.
 _SLUGS = {METHOD_ZERO: "0_zero", METHOD_BASELINE: "0_baseline", METHOD_PATCH: "1_patch", METHOD_EGO: "2_egomotion",
-          METHOD_STEREO: "2_stereo", METHOD_NET: "3_network", METHOD_EGODEPTH: "3_egodepth"}
+          METHOD_STEREO: "2_stereo", METHOD_NET: "3_network", METHOD_EGODEPTH: "4_egodepth"}
 
 
 class DemoError(ValueError):
@@ -326,6 +326,9 @@ def _tables(out: Path, names: list[str]) -> str:
     from eval.tables import load_results, results_tables, write_text_atomic
 
     res = load_results([out / "eval"])
+    # rows in the order of the evaluation folders' names (_SLUGS), whichever sequence holds a method first
+    for rows in (res.flow, res.egomotion, res.depth):
+        rows.sort(key=lambda r: _SLUGS.get(r.method, "9_" + r.method))
     text = {fmt: results_tables(res, fmt, sequences=names) for fmt in ("markdown", "latex")}
     write_text_atomic(out / "tables.md", text["markdown"])
     write_text_atomic(out / "tables.tex", text["latex"])

@@ -89,15 +89,18 @@ def test_demo_runs_the_egodepth_network_beside_the_stereo_solver_and_the_baselin
                    figures=0, egodepth_sequence=ego)
     assert res["sequences"] == ["tiny_indoor", "tiny_half"]
     metrics = _metrics(tmp_path)
-    for key in ("0_baseline_dt1", "2_stereo_dt1", "3_egodepth_dt1"):
+    for key in ("0_baseline_dt1", "2_stereo_dt1", "4_egodepth_dt1"):
         m = metrics[f"tiny_half/{key}/metrics.json"]
         assert m["sequence"] == "tiny_half" and m["sequence_metrics"]["n_windows"] > 0
-    net = metrics["tiny_half/3_egodepth_dt1/metrics.json"]
+    net = metrics["tiny_half/4_egodepth_dt1/metrics.json"]
     base = metrics["tiny_half/0_baseline_dt1/metrics.json"]
     assert "egomotion" in net and "depth" in net and "egomotion" in base and "depth" in base
     md = (tmp_path / "tables.md").read_text()
     assert METHOD_EGODEPTH in md and METHOD_BASELINE in md and "tiny_half 10 m" in md
     assert f"{net['depth']['10']:.2f}" in md and f"{base['egomotion']['arpe_deg']:.2f}" in md
+    # rows in the evaluation folders' order (references, CMax, networks) across the sequences
+    dt1 = [line.split(" | ")[1] for line in md.splitlines() if line.startswith("| dt = 1 frame |")]
+    assert dt1 == [METHOD_BASELINE, METHOD_ZERO, METHOD_PATCH, METHOD_STEREO, METHOD_NET, METHOD_EGODEPTH]
     # the baseline is the kept training statistics': 18.9 m everywhere
     from cmax.result_file import read_result
 
