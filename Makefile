@@ -5,7 +5,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: venv test demo demo-quick lint bench clean
+.PHONY: venv test demo demo-quick lint bench clean clean-cache
 
 venv: $(STAMP)
 
@@ -32,3 +32,9 @@ bench: $(STAMP)
 
 clean:
 	rm -rf $(VENV) demo_out
+
+# numba's on-disk cache (cache=True) keys a kernel on its own file only: a kernel that calls one from
+# another module (cmax/fused_bfgs.py -> cmax/loss_kernels.py) keeps the old callee compiled in after that
+# module changes. Run this after editing a kernel that others call.
+clean-cache:
+	find cmax eval learned -name '*.nbi' -delete -o -name '*.nbc' -delete
