@@ -15,11 +15,14 @@ translation (in the earlier camera's frame) divided by their time step.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
 
+from cmax.atomic import write_text_atomic
 from cmax.camera import PinholeCamera
 from cmax.motion_models import DenseRigidBasis
 from cmax.result_file import SolveResult
@@ -27,7 +30,8 @@ from cmax.result_file import SolveResult
 from .metrics import relative_pose
 from .mvsec_gt import MvsecGT, MvsecGTError
 
-__all__ = ["TrainingStatistics", "egodepth_baseline", "training_statistics"]
+__all__ = ["TrainingStatistics", "egodepth_baseline", "load_training_statistics", "save_training_statistics",
+           "training_statistics"]
 
 
 @dataclass(frozen=True)
@@ -70,6 +74,35 @@ def training_statistics(gt_paths: Sequence) -> TrainingStatistics:
     if depth_n == 0 or vel_n == 0:
         raise MvsecGTError(f"no valid GT depth pixel ({depth_n}) or pose pair ({vel_n}) in {list(map(str, gt_paths))}")
     return TrainingStatistics(depth_sum / depth_n, vel_sum / vel_n, depth_n, vel_n)
+
+
+def save_training_statistics(stats: TrainingStatistics, path, train_gt: Sequence = ()) -> Path:
+    """Write ``stats`` as JSON (``mean_depth_m``, ``mean_velocity_m_per_s``, ``n_depth_pixels``,
+    ``n_pose_pairs`` and the names of the ``train_gt`` files), atomically; for
+    :func:`load_training_statistics` (``cmax baseline --train-stats``)."""
+    doc = {"mean_depth_m": float(stats.mean_depth_m),
+           "mean_velocity_m_per_s": [float(v) for v in stats.mean_velocity_m_per_s],
+           "n_depth_pixels": int(stats.n_depth_pixels), "n_pose_pairs": int(stats.n_pose_pairs),
+           "train_gt": [Path(p).name for p in train_gt]}
+    return write_text_atomic(path, json.dumps(doc, indent=2) + "\n")
+
+
+def load_training_statistics(path) -> TrainingStatistics:
+    """The :class:`TrainingStatistics` of a JSON file of :func:`save_training_statistics` (MvsecGTError
+    naming the file and the key when it is unreadable or incomplete)."""
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise MvsecGTError(f"{path}: cannot read training statistics ({exc})") from exc
+    for key in ("mean_depth_m", "mean_velocity_m_per_s", "n_depth_pixels", "n_pose_pairs"):
+        if not isinstance(doc, dict) or key not in doc:
+            raise MvsecGTError(f"{path}: {key}: missing key (training statistics)")
+    vel = np.asarray(doc["mean_velocity_m_per_s"], np.float64)
+    depth = float(doc["mean_depth_m"])
+    if vel.shape != (3,) or not np.all(np.isfinite(vel)) or not (np.isfinite(depth) and depth > 0):
+        raise MvsecGTError(f"{path}: mean_depth_m must be > 0 and mean_velocity_m_per_s 3 finite numbers")
+    return TrainingStatistics(depth, vel, int(doc["n_depth_pixels"]), int(doc["n_pose_pairs"]))
 
 
 def egodepth_baseline(like: SolveResult, stats: TrainingStatistics, camera: PinholeCamera) -> SolveResult:

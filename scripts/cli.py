@@ -590,8 +590,14 @@ def _run_predict(args) -> int:
 def _add_baseline(p: argparse.ArgumentParser) -> None:
     p.add_argument("--like", required=True, metavar="RESULT.h5",
                    help="result file whose windows the baseline takes (e.g. cmax predict --model egodepth)")
-    p.add_argument("--train-gt", required=True, nargs="+", metavar="GT",
-                   help="*_gt.hdf5 of the training sequences: their mean depth and mean camera velocity")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--train-gt", nargs="+", metavar="GT",
+                     help="*_gt.hdf5 of the training sequences: their mean depth and mean camera velocity")
+    src.add_argument("--train-stats", metavar="STATS.json",
+                     help="those statistics as saved by --save-stats (e.g. learned/checkpoints/"
+                          "egodepth_quarter_sim_training_stats.json, beside the kept network)")
+    p.add_argument("--save-stats", metavar="STATS.json", default=None,
+                   help="with --train-gt: also write the statistics, for --train-stats")
     p.add_argument("--calib", required=True, metavar="DIR_or_YAML",
                    help="rectified calibration of the --like result's camera (for the baseline's flow)")
     p.add_argument("--out", required=True, metavar="BASE.h5", help="result file to write")
@@ -600,23 +606,35 @@ def _add_baseline(p: argparse.ArgumentParser) -> None:
 def _run_baseline(args) -> int:
     from cmax.camera import CameraError, PinholeCamera
     from cmax.result_file import write_result
-    from eval.baselines import egodepth_baseline, training_statistics
+    from eval.baselines import (
+        egodepth_baseline,
+        load_training_statistics,
+        save_training_statistics,
+        training_statistics,
+    )
     from eval.calibration import CalibrationError, read_camchain
     from eval.mvsec_gt import MvsecGTError
 
     if Path(args.out).resolve() == Path(args.like).resolve():
         raise CliError("--out must not be the --like file")
+    if args.save_stats is not None and args.train_gt is None:
+        raise CliError("--save-stats needs --train-gt (the statistics are computed from the GT files)")
     like = read_result(args.like)
     path = _camchain_path(args.calib)
     try:
         stereo = read_camchain(path)
         cam = PinholeCamera.from_calibration(stereo.right if like.attrs.get("camera") == "right" else stereo.left)
-        stats = training_statistics(args.train_gt)
+        if args.train_gt is not None:
+            stats = training_statistics(args.train_gt)
+        else:
+            stats = load_training_statistics(args.train_stats)
         base = egodepth_baseline(like, stats, cam)
     except (CameraError, CalibrationError) as exc:
         raise CliError(f"--calib {path}: {exc}") from exc
     except MvsecGTError as exc:
-        raise CliError(f"--train-gt: {exc}") from exc
+        raise CliError(f"{'--train-gt' if args.train_gt is not None else '--train-stats'}: {exc}") from exc
+    if args.save_stats is not None:
+        print(f"cmax baseline: statistics -> {save_training_statistics(stats, args.save_stats, args.train_gt)}")
     out = write_result(args.out, base)
     v = stats.mean_velocity_m_per_s
     print(f"cmax baseline: {len(base)} windows, depth {stats.mean_depth_m:.3f} m, velocity "

@@ -28,9 +28,9 @@ On the embedded default (no download), for each demo sequence (a small simulated
    before / after.
 
 Every step is one ``cmax`` subcommand run in-process (:func:`scripts.cli.main`), so the tables are what
-``cmax evaluate`` computes; the baseline alone is :func:`eval.baselines.egodepth_baseline` (what
-``cmax baseline`` runs) on the stored training statistics, as the demo does not simulate the training
-drives. ``--quick`` runs shorter sequences (1 s, 0.8 s and 1 s instead of 4 s, 3 s and 3 s).
+``cmax evaluate`` computes (the baseline is ``cmax baseline --train-stats`` on the statistics kept
+beside the checkpoint, as the demo does not simulate the training drives). ``--quick`` runs shorter
+sequences (1 s, 0.8 s and 1 s instead of 4 s, 3 s and 3 s).
 ``--mvsec DIR`` runs steps 1-4 on a real MVSEC folder instead (``outdoor_day1``,
 ``indoor_flying1``-``3``: ``<seq>_data.hdf5``, ``<seq>_gt.hdf5`` and the calibration folder
 ``<scene>_calib/`` or ``<seq>_calib/`` holding ``camchain-*.yaml`` for the egomotion solver), with a
@@ -265,27 +265,6 @@ def _run_sequence(name: str, paths: dict, out: Path, checkpoint: Path, jobs: int
     return results
 
 
-def _baseline_result(like: Path, stats_path: Path, calib: Path, out: Path) -> Path:
-    """``cmax baseline`` on the windows of ``like`` from the training statistics kept beside the checkpoint
-    (the demo does not simulate the training drives)."""
-    import numpy as np
-
-    from cmax.camera import PinholeCamera
-    from cmax.result_file import read_result, write_result
-    from eval.baselines import TrainingStatistics, egodepth_baseline
-    from eval.calibration import find_camchain, read_camchain
-
-    try:
-        doc = json.loads(stats_path.read_text(encoding="utf-8"))
-        stats = TrainingStatistics(float(doc["mean_depth_m"]), np.asarray(doc["mean_velocity_m_per_s"], np.float64),
-                                   int(doc["n_depth_pixels"]), int(doc["n_pose_pairs"]))
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise DemoError(f"{stats_path}: the training statistics of the egodepth baseline cannot be read ({exc})") \
-            from exc
-    camera = PinholeCamera.from_calibration(read_camchain(find_camchain(calib)).left)
-    return write_result(out, egodepth_baseline(read_result(like), stats, camera))
-
-
 def _run_egodepth(name: str, paths: dict, out: Path, checkpoint: Path, jobs: int, progress: bool,
                   all_windows: bool, figures: int) -> dict:
     """The egomotion + depth network beside the classical stereo solver and the baseline, dt = 1."""
@@ -302,9 +281,9 @@ def _run_egodepth(name: str, paths: dict, out: Path, checkpoint: Path, jobs: int
            "--out", str(results[(METHOD_EGODEPTH, 1)]), "--full-sensor", "--calib", str(paths["calib"]), *quiet],
           f"the egomotion + depth network on {name}")
     stats = checkpoint.with_name(checkpoint.stem + "_training_stats.json")
-    results[(METHOD_BASELINE, 1)] = _baseline_result(results[(METHOD_EGODEPTH, 1)], stats, paths["calib"],
-                                                     runs / "baseline_dt1.h5")
-    _say(f"  baseline -> {results[(METHOD_BASELINE, 1)]}")
+    results[(METHOD_BASELINE, 1)] = runs / "baseline_dt1.h5"
+    _cmax(["baseline", "--like", str(results[(METHOD_EGODEPTH, 1)]), "--train-stats", str(stats), "--calib",
+           str(paths["calib"]), "--out", str(results[(METHOD_BASELINE, 1)])], f"the baseline on {name}")
     for (method, dt), pred in results.items():
         _evaluate(name, paths, pred, dt, method, out / "eval" / name / f"{_SLUGS[method]}_dt{dt}", progress,
                   all_windows, figures)

@@ -83,3 +83,21 @@ def test_cli(tmp_path, capsys):
     rc = main(["baseline", "--like", str(like), "--train-gt", str(tmp_path / "none_gt.hdf5"), "--calib", str(calib),
                "--out", str(tmp_path / "b2.h5")])
     assert rc == 2 and "none_gt.hdf5" in capsys.readouterr().err
+    # the statistics saved once and reused without the GT files give the same baseline
+    stats_path = tmp_path / "stats.json"
+    assert main(["baseline", "--like", str(like), "--train-gt", str(gt), "--calib", str(calib), "--out",
+                 str(tmp_path / "b3.h5"), "--save-stats", str(stats_path)]) == 0
+    assert "statistics ->" in capsys.readouterr().out
+    assert main(["baseline", "--like", str(like), "--train-stats", str(stats_path), "--calib", str(calib), "--out",
+                 str(tmp_path / "b4.h5")]) == 0
+    capsys.readouterr()
+    a, b = read_result(tmp_path / "b3.h5"), read_result(tmp_path / "b4.h5")
+    np.testing.assert_array_equal(a.flow_px_per_s, b.flow_px_per_s)
+    np.testing.assert_array_equal(a.extras["depth_m"], b.extras["depth_m"])
+    stats_path.write_text('{"mean_depth_m": 5.0}')
+    assert main(["baseline", "--like", str(like), "--train-stats", str(stats_path), "--calib", str(calib), "--out",
+                 str(tmp_path / "b5.h5")]) == 2
+    assert "mean_velocity_m_per_s: missing key" in capsys.readouterr().err
+    assert main(["baseline", "--like", str(like), "--train-stats", str(stats_path), "--calib", str(calib), "--out",
+                 str(tmp_path / "b6.h5"), "--save-stats", str(tmp_path / "s2.json")]) == 2
+    assert "--save-stats needs --train-gt" in capsys.readouterr().err
