@@ -221,13 +221,25 @@ def _evaluate(name: str, paths: dict, pred: Path, dt: int, method: str, folder: 
     _cmax(args, f"evaluating {method} on {name}, dt = {dt}")
 
 
+def _runs_folder(out: Path, name: str, paths: dict, progress: bool) -> tuple[Path, list[str], str]:
+    """``(OUT/runs/<name>/ (created), the progress flag for subcommands, the data file)`` of a sequence."""
+    runs = out / "runs" / name
+    runs.mkdir(parents=True, exist_ok=True)
+    return runs, ([] if progress else ["--no-progress"]), str(paths["data"])
+
+
+def _evaluate_all(name: str, paths: dict, results: dict, out: Path, progress: bool, all_windows: bool,
+                  figures: int) -> None:
+    """``cmax evaluate`` every result of ``results`` ({(method, dt): file}) into ``OUT/eval/<name>/<slug>_dt<k>``."""
+    for (method, dt), pred in results.items():
+        _evaluate(name, paths, pred, dt, method, out / "eval" / name / f"{_SLUGS[method]}_dt{dt}", progress,
+                  all_windows, figures)
+
+
 def _run_sequence(name: str, paths: dict, out: Path, checkpoint: Path, jobs: int, progress: bool,
                   all_windows: bool, figures: int) -> dict:
     """Solve, predict and evaluate one sequence; returns the result files by (method, dt)."""
-    runs = out / "runs" / name
-    runs.mkdir(parents=True, exist_ok=True)
-    quiet = [] if progress else ["--no-progress"]
-    data = str(paths["data"])
+    runs, quiet, data = _runs_folder(out, name, paths, progress)
     results = {}
     for dt in (1, 4):
         pred = runs / f"patch_dt{dt}.h5"
@@ -258,20 +270,14 @@ def _run_sequence(name: str, paths: dict, out: Path, checkpoint: Path, jobs: int
         _cmax(["predict", "--checkpoint", str(checkpoint), "--data", data, "--dt", str(dt), "--out", str(pred),
                "--num-events", count, "--full-sensor", *quiet], f"the network on {name}, dt = {dt}")
         results[(METHOD_NET, dt)] = pred
-    for (method, dt), pred in results.items():
-        slug = _SLUGS[method]
-        _evaluate(name, paths, pred, dt, method, out / "eval" / name / f"{slug}_dt{dt}", progress, all_windows,
-                  figures)
+    _evaluate_all(name, paths, results, out, progress, all_windows, figures)
     return results
 
 
 def _run_egodepth(name: str, paths: dict, out: Path, checkpoint: Path, jobs: int, progress: bool,
                   all_windows: bool, figures: int) -> dict:
     """The egomotion + depth network beside the classical stereo solver and the baseline, dt = 1."""
-    runs = out / "runs" / name
-    runs.mkdir(parents=True, exist_ok=True)
-    quiet = [] if progress else ["--no-progress"]
-    data = str(paths["data"])
+    runs, quiet, data = _runs_folder(out, name, paths, progress)
     results = {(METHOD_STEREO, 1): runs / "stereo_dt1.h5", (METHOD_EGODEPTH, 1): runs / "egodepth_dt1.h5"}
     _cmax(["solve", data, "--dt", "1", "--method", "stereo-egomotion", "--calib", str(paths["calib"]), "--jobs",
            str(jobs), "--out", str(results[(METHOD_STEREO, 1)]), "--overwrite", *quiet],
@@ -284,9 +290,7 @@ def _run_egodepth(name: str, paths: dict, out: Path, checkpoint: Path, jobs: int
     results[(METHOD_BASELINE, 1)] = runs / "baseline_dt1.h5"
     _cmax(["baseline", "--like", str(results[(METHOD_EGODEPTH, 1)]), "--train-stats", str(stats), "--calib",
            str(paths["calib"]), "--out", str(results[(METHOD_BASELINE, 1)])], f"the baseline on {name}")
-    for (method, dt), pred in results.items():
-        _evaluate(name, paths, pred, dt, method, out / "eval" / name / f"{_SLUGS[method]}_dt{dt}", progress,
-                  all_windows, figures)
+    _evaluate_all(name, paths, results, out, progress, all_windows, figures)
     return results
 
 
