@@ -5,11 +5,22 @@ workers, multiprocessing pools). The ``workqueue`` layer has no such problem and
 so it is the default here; a user who sets ``NUMBA_THREADING_LAYER`` keeps their choice. Kernels
 never rely on numba's global thread count: those that run in parallel take ``num_threads`` as an
 argument and split their work into that many chunks with private buffers.
+
+numba's on-disk cache (``cache=True``) checks each kernel against its own file only, but a compiled
+kernel holds a copy of every kernel it calls: after an edit to ``loss_kernels.py`` the cached kernels
+of ``fused_bfgs.py`` ran the old callee (out-of-range indexing, a segfault here once).
+:func:`drop_stale_caches` closes that hole: every module with cached kernels gets a fingerprint of its
+own source and of the package modules it imports (transitively), kept beside its cache files; where the
+fingerprint changed, that module's cache files are deleted before any kernel runs, so numba recompiles
+them. It runs for ``cmax`` when this module is imported, and for ``eval.simulator`` from its package.
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
+import re
+from pathlib import Path
 
 os.environ.setdefault("NUMBA_THREADING_LAYER", "workqueue")
 
@@ -18,7 +29,87 @@ import numba  # noqa: E402
 if "NUMBA_THREADING_LAYER" in os.environ:
     numba.config.THREADING_LAYER = os.environ["NUMBA_THREADING_LAYER"]
 
-__all__ = ["check_num_threads"]
+__all__ = ["check_num_threads", "drop_stale_caches"]
+
+_STAMP = ".numba-deps"
+_CACHED_KERNEL = re.compile(rb"jit\([^)]*\bcache\s*=\s*True")
+
+
+def _imported_modules(source: str, package: str) -> set[str]:
+    """Names of the sibling modules that ``source`` imports (``from .m import``, ``from . import m``, and the
+    same spelled with ``package``)."""
+    pkg = re.escape(package)
+    names = set(re.findall(rf"^\s*from\s+(?:\.|{pkg}\.)(\w+)\s+import\b", source, re.M))
+    for group in re.findall(rf"^\s*from\s+(?:\.|{pkg})\s+import\s+\(?([\w\s,]+)", source, re.M):
+        names.update(n.split()[0] for n in group.split(",") if n.strip())
+    return names
+
+
+def _cache_dirs(package_dir: Path) -> list[Path]:
+    """Where numba may keep the package's cache files: its ``__pycache__``, ``NUMBA_CACHE_DIR`` and the
+    user-wide cache (the last two under numba's per-directory subfolder name)."""
+    dirs = [package_dir / "__pycache__"]
+    path = os.path.abspath(package_dir)  # as numba names the folder: its name and the sha1 of its path
+    sub = os.path.basename(path) + "_" + hashlib.sha1(path.encode()).hexdigest()
+    if numba.config.CACHE_DIR:
+        dirs.append(Path(numba.config.CACHE_DIR) / sub)
+    try:
+        from numba.misc.appdirs import AppDirs
+
+        dirs.append(Path(AppDirs(appname="numba", appauthor=False).user_cache_dir) / sub)
+    except Exception:  # noqa: BLE001  (an older or newer numba without it: the in-tree cache is still checked)
+        pass
+    return dirs
+
+
+def drop_stale_caches(package_dir, package: str) -> list[str]:
+    """Delete the numba cache files of every module of ``package_dir`` (a package named ``package``) whose
+    source, or that of a module of the package it imports directly or through others, changed since the
+    files were written (or that has cache files of unknown provenance); returns the deleted file names.
+
+    A module counts when it has a ``...jit(..., cache=True)`` kernel. Its fingerprint (sha256 over the sources of it and
+    its imported modules) is stored as ``<module>.numba-deps`` beside the cache files. Never raises for an
+    unreadable or read-only place: the check is skipped there.
+    """
+    root = Path(package_dir)
+    try:
+        sources = {p.stem: p.read_bytes() for p in sorted(root.glob("*.py"))}
+    except OSError:
+        return []
+    deps = {m: _imported_modules(src.decode("utf-8", "replace"), package) & sources.keys()
+            for m, src in sources.items()}
+    deleted: list[str] = []
+    for module, src in sources.items():
+        if not _CACHED_KERNEL.search(src):
+            continue
+        closure, todo = {module}, [module]
+        while todo:
+            for d in deps[todo.pop()] - closure:
+                closure.add(d)
+                todo.append(d)
+        digest = hashlib.sha256()
+        for m in sorted(closure):
+            digest.update(m.encode() + b"\0" + hashlib.sha256(sources[m]).digest())
+        fingerprint = digest.hexdigest()
+        for k, cache in enumerate(_cache_dirs(root)):
+            stamp = cache / (module + _STAMP)
+            try:
+                if k == 0:  # the in-tree cache, which numba creates at the first import anyway
+                    cache.mkdir(exist_ok=True)
+                if not cache.is_dir() or (stamp.is_file() and stamp.read_text().strip() == fingerprint):
+                    continue
+                for f in sorted(cache.glob(module + ".*.nb[ic]")):
+                    f.unlink(missing_ok=True)
+                    deleted.append(f.name)
+                tmp = cache / f".{module}{_STAMP}.{os.getpid()}.tmp"
+                tmp.write_text(fingerprint + "\n")
+                os.replace(tmp, stamp)
+            except OSError:
+                continue
+    return deleted
+
+
+drop_stale_caches(os.path.dirname(os.path.abspath(__file__)), "cmax")
 
 
 def check_num_threads(num_threads: int) -> int:

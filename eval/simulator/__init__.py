@@ -7,6 +7,10 @@ Modules: :mod:`.camera` (rectified stereo pinhole, poses, exact flow from depth)
 Entry points: :func:`simulate` (writes files), :func:`run_simulation` (in memory), :func:`list_scenes`.
 """
 
+import os as _os
+
+from cmax._numba_setup import drop_stale_caches as _drop_stale_caches
+
 from .camera import MVSEC_BASELINE_M, PinholeCamera, StereoRig, flow_from_depth, project_points
 from .simulate import (
     SCENES,
@@ -34,3 +38,7 @@ __all__ = [
     "simulate",
     "write_result",
 ]
+
+# before any kernel of the package runs (they compile at their first call): recompile those whose
+# callees' sources changed (see cmax._numba_setup)
+_drop_stale_caches(_os.path.dirname(_os.path.abspath(__file__)), "eval.simulator")
