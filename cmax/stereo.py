@@ -338,6 +338,17 @@ class StereoEgomotionSolver:
                        loss_after=loss_after, inverse_depth=inverse_depth.astype(np.float32), metric=True,
                        seconds=mono.seconds + time.perf_counter() - start, extras={**mono.extras, **extras})
 
+    def refine_with_depth(self, events: Events, t0_s: float, t1_s: float, inverse_depth, omega, vel):
+        """The motion refinement on its own: ``(w [rad/s], v [m/s], loss_after)`` minimising the timestamp
+        loss of the left window ``events`` over ``[t0_s, t1_s)`` with the metric ``inverse_depth`` (H, W; 1/m,
+        0 = infinitely far) held fixed, from ``(omega, vel)``; None where the start is already the lowest
+        (or the solve fails). From the GT depth and motion it finds the loss's own minimum nearest the
+        truth (``benchmarks/pose_loss_floor.py``)."""
+        rho = np.asarray(inverse_depth, dtype=np.float64)
+        if rho.shape != tuple(self.left.sensor_size) or not np.all(np.isfinite(rho)):
+            raise ValueError(f"inverse_depth must be finite and {tuple(self.left.sensor_size)}, got {rho.shape}")
+        return self._refine_motion(events, float(t0_s), float(t1_s) - float(t0_s), rho, omega, vel)
+
     def _refine_motion(self, events: Events, t0_s: float, duration: float, inverse_depth: np.ndarray, omega, vel):
         """(w [rad/s], v [m/s], loss_after) minimising the timestamp loss with ``inverse_depth`` (1/m, dense)
         held fixed, from ``(omega, vel)``; None where the start is already the lowest or the solve fails.
