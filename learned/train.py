@@ -117,7 +117,7 @@ CHECKPOINT_NAME = "checkpoint.pt"
 METRICS_NAME = "metrics.csv"
 
 # Config fields that may change between a run and its resumption (they do not change the loss curve).
-_RESUMABLE_CHANGES = ("steps", "checkpoint_every", "num_workers", "device", "val_data", "val_gt", "val_dt",
+_RESUMABLE_CHANGES = ("steps", "checkpoint_every", "num_workers", "device", "threads", "val_data", "val_gt", "val_dt",
                       "val_num_events", "val_region")
 VALIDATION_NAME = "validation.csv"
 
@@ -141,7 +141,10 @@ class TrainConfig:
     Optimiser: Adam with ``lr``, ``weight_decay``, ``betas``; the rate times ``lr_decay`` every
     ``lr_decay_epochs`` epochs. Loop: ``batch_size``, ``steps`` (total optimiser steps),
     ``checkpoint_every`` steps, ``seed`` (network init, data order and draws), ``num_workers``
-    (DataLoader), ``device``. Validation (optional): with ``val_data`` (a ``*_data.hdf5``) and ``val_gt``
+    (DataLoader), ``device``, ``threads`` (torch's intra-op threads, ``torch.set_num_threads``; None:
+    torch's default, one per core. Two runs at the default on this 2-core machine took 7-12 s per step
+    each against 0.55 s for one alone: give each of several concurrent runs its share of the cores).
+    Validation (optional): with ``val_data`` (a ``*_data.hdf5``) and ``val_gt``
     (its ``*_gt.hdf5``, e.g. a simulated sequence), the AEE over windows of ``val_dt`` frames
     (:func:`learned.predict.predict` with ``val_num_events`` events, default ``num_events``, then
     :func:`eval.evaluate.evaluate_flow`, standard protocol, every window) after every checkpoint.
@@ -174,6 +177,7 @@ class TrainConfig:
     seed: int = 0
     num_workers: int = 0
     device: str = "cpu"
+    threads: int | None = None
     val_data: str | None = None
     val_gt: str | None = None
     val_dt: int = 1
@@ -221,6 +225,9 @@ class TrainConfig:
             bad("seed", "must be a non-negative integer")
         if isinstance(self.num_workers, bool) or not isinstance(self.num_workers, int) or self.num_workers < 0:
             bad("num_workers", "must be a non-negative integer")
+        if self.threads is not None and (isinstance(self.threads, bool) or not isinstance(self.threads, int)
+                                         or self.threads < 1):
+            bad("threads", "must be None (torch's default) or a positive integer")
         if isinstance(self.num_residual, bool) or not isinstance(self.num_residual, int) or self.num_residual < 0:
             bad("num_residual", "must be a non-negative integer")
         for name in ("lr", "lambda_smooth", "smooth_eps", "lr_decay", "weight_decay", "loss_eps"):
@@ -541,8 +548,23 @@ def run_training(config, run_dir: Path, ckpt: dict | None, model: torch.nn.Modul
     end, ``metrics.csv`` (every term of ``step_terms(batch) -> {"loss": ..., term: ...}``), exact resume
     from ``ckpt`` (:func:`check_resume`), the non-finite stop, and optionally ``validate(step) -> row``
     after every checkpoint (``validation.csv``). ``dataset`` needs ``set_epoch`` and ``len``;
-    ``extra_state`` entries are stored in every checkpoint too. Returns the summary described in
-    :func:`train`."""
+    ``extra_state`` entries are stored in every checkpoint too. With ``config.threads`` torch runs on that
+    many threads meanwhile (restored after). Returns the summary described in :func:`train`."""
+    threads = getattr(config, "threads", None)
+    before = torch.get_num_threads()
+    if threads is not None:
+        torch.set_num_threads(threads)
+    try:
+        return _run_training(config, run_dir, ckpt, model, dataset, collate_fn, step_terms, checkpoint_format, arch,
+                             validate=validate, progress=progress, extra_state=extra_state)
+    finally:
+        if threads is not None:
+            torch.set_num_threads(before)
+
+
+def _run_training(config, run_dir: Path, ckpt: dict | None, model: torch.nn.Module, dataset, collate_fn,
+                  step_terms, checkpoint_format: str, arch: dict, *, validate, progress: bool,
+                  extra_state: dict | None) -> dict:
     run_dir = Path(run_dir)
     ckpt_path = run_dir / CHECKPOINT_NAME
     metrics_path = run_dir / METRICS_NAME

@@ -483,6 +483,9 @@ def _add_train(p: argparse.ArgumentParser) -> None:
                         "validation.csv; overrides the config's val_data / val_gt")
     p.add_argument("--export", default=None, metavar="FILE",
                    help="also write a weights-only copy of the final checkpoint to FILE (for predict / the demo)")
+    p.add_argument("--threads", type=int, default=None, metavar="T",
+                   help="torch threads (overrides the config's threads; default: torch's, one per core). Give "
+                        "concurrent runs their share: two at the default on 2 cores ran 13-22x slower")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -516,6 +519,8 @@ def _run_train(args) -> int:
             config = dataclasses.replace(config, calib=str(args.calib))
         if args.val is not None:
             config = dataclasses.replace(config, val_data=str(args.val[0]), val_gt=str(args.val[1]))
+        if args.threads is not None:
+            config = dataclasses.replace(config, threads=int(args.threads))
         if args.teacher is not None:
             if len(args.teacher) != len(args.data):
                 raise CliError(f"--teacher needs one file per --data file ({len(args.data)}), got {len(args.teacher)}")

@@ -4,6 +4,8 @@ ARPE / ARRE and depth from it."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -72,8 +74,9 @@ def test_cli_train_and_predict_egodepth(trained, tmp_path, capsys):
     run = tmp_path / "run"
     slim = tmp_path / "slim.pt"
     assert main(["train", "--model", "egodepth", "--data", str(seq["data"]), "--out", str(run), "--config", str(cfg),
-                 "--calib", str(seq["calib_dir"]), "--no-progress", "--export", str(slim)]) == 0
+                 "--calib", str(seq["calib_dir"]), "--no-progress", "--export", str(slim), "--threads", "1"]) == 0
     assert (run / "checkpoint.pt").is_file()
+    assert json.loads((run / "config.json").read_text())["threads"] == 1
     out = tmp_path / "pred.h5"
     assert main(["predict", "--model", "egodepth", "--checkpoint", str(run / "checkpoint.pt"), "--data",
                  str(seq["data"]), "--dt", "1", "--out", str(out), "--no-progress"]) == 0

@@ -286,3 +286,21 @@ def _refusing_import(name):
         return real(mod, *args, **kwargs)
 
     return imp
+
+
+def test_threads_setting(straight, sim_file, tmp_path, monkeypatch):
+    with pytest.raises(ValueError, match="threads"):
+        dataclasses.replace(CFG, threads=0)
+    with pytest.raises(ValueError, match="threads"):
+        TrainConfig(threads=1.5)
+    _, run = straight
+    shutil.copytree(run, tmp_path / "run")
+    calls = []
+    real = torch.set_num_threads
+    monkeypatch.setattr(torch, "set_num_threads", lambda n: (calls.append(n), real(n)))
+    before = torch.get_num_threads()
+    # a thread count is not part of the run: resuming with another is allowed (two more steps here)
+    out = train(dataclasses.replace(CFG, steps=8, threads=1), sim_file, tmp_path / "run", resume=True,
+                progress=False)
+    assert out["start_step"] == 6 and out["steps"] == 8
+    assert calls == [1, before] and torch.get_num_threads() == before
