@@ -8,8 +8,9 @@ the plane sweep's start (``rigid_init="sweep"``).
 
 Windows (deterministic): ``cmax.synthetic.make_window`` rotation (seed 0), capped at 30,000 events,
 and 30,000-event windows of a simulated ``indoor_flying`` sequence (``eval.simulator``, 0.4 s,
-seed 0; left camera, MVSEC geometry). Per window and solver: the median process CPU time of
-``repeats`` solves with the solver reused (one warm-up solve first compiles the kernels).
+seed 0; left camera, MVSEC geometry). Per window and solver: the median process CPU time of 3 solves
+(9 for the rotation solve; 1 / 3 with ``--quick``) with the solver reused (one warm-up solve first
+compiles the kernels).
 """
 
 from __future__ import annotations
@@ -78,7 +79,9 @@ def main(argv=None) -> int:
     for name, ev, t0, t1 in wins:
         ms, res = {}, {}
         for k, s in solvers.items():
-            sec, res[k] = _cpu(lambda s=s, ev=ev, t0=t0, t1=t1: s.solve(ev, t0, t1), repeats)
+            # the ~10 ms rotation solve is the most exposed to a busy machine's stalls: more repeats
+            n = 3 * repeats if k == "rotation" else repeats
+            sec, res[k] = _cpu(lambda s=s, ev=ev, t0=t0, t1=t1: s.solve(ev, t0, t1), n)
             ms[k] = 1e3 * sec
         # same-run reference: one full-resolution loss + gradient of the window at the patch-flow solution
         ref = 1e3 * loss_eval_cost(PatchFlowConfig(), ev, t0, t1, res["patch flow"].flow_px_per_s, 3)

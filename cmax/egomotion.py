@@ -399,7 +399,7 @@ class RotationSolver:
         if not after < before * (1.0 - self.config.min_improvement):
             omega, after, status = np.zeros(3), before, "no_motion"
         w_s = omega / win.duration
-        flow = self._dense().flow(w_s).astype(np.float32)
+        flow = self._dense().flow(w_s, dtype=np.float32)
         return EgomotionResult(float(t0_s), float(t1_s), flow, w_s, np.full(3, np.nan), None, before, after, its,
                                counter[0], time.perf_counter() - start, status, len(events))
 
@@ -591,7 +591,7 @@ class EgomotionSolver(RotationSolver):
         w_s = omega / win.duration
         # |v| = 1 per second: the per-window inverse depth rho (|v| = 1 per window) times 1 / duration
         rho_s = dense_rho / win.duration
-        flow = self._dense().flow(w_s, vel, rho_s).astype(np.float32)
+        flow = self._dense().flow(w_s, vel, rho_s, dtype=np.float32)
         return EgomotionResult(float(t0_s), float(t1_s), flow, w_s, vel, rho_s.astype(np.float32), before, after,
                                its + its2, counter[0], time.perf_counter() - start, status, len(events))
 

@@ -571,6 +571,24 @@ class TimestampLoss:
                                self.last_losses, self.last_counts)
         return (loss, gu, gv) if grad else loss
 
+    def zero_flow(self, x, y, tau, pol) -> float:
+        """``self(x, y, tau, pol, 0, 0, grad=False)`` in one splat pass: at zero flow the warp is the identity
+        at every reference time, so every reference has the same images, loss and touched cells. The
+        result, ``last_losses`` and ``last_counts`` are bit-identical to that call's (the total is summed
+        in the same order), at 1 / len(tau_refs) of its cost."""
+        n = x.shape[0]
+        self._prepare(n)
+        zero = np.zeros(n)
+        one, count = np.zeros(1), np.zeros(1, dtype=np.int64)
+        _ts_loss_kernel(x, y, tau, pol, zero, zero, self.tau_refs[:1], self.height, self.width, self.eps,
+                        self._mode, False, self._s1, self._st, self._touched, np.empty(0), np.empty(0), one, count)
+        self.last_losses[:] = one[0]
+        self.last_counts[:] = count[0]
+        total = 0.0
+        for value in self.last_losses:  # the kernel's accumulation over references
+            total += float(value)
+        return total
+
     def linear_field(self, x, y, tau, pol, iu, wu, iv, wv, theta, v_offset: int = 0):
         """Loss and ``dL/dtheta`` (K,) of the per-event flow ``u_i = sum_j wu[i, j] theta[iu[i, j]]``,
         ``v_i = sum_j wv[i, j] theta[iv[i, j] + v_offset]`` (a motion model linear in its parameters: a

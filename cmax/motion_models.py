@@ -205,9 +205,13 @@ class DenseRigidBasis:
         self._rot = np.ascontiguousarray(np.stack([bu.T, bv.T]))  # (2, 3, H*W)
         self._trans = np.ascontiguousarray(np.stack([au.T, av.T]))
 
-    def flow(self, w, v=None, inverse_depth=None) -> np.ndarray:
-        """The same (2, H, W) float64 field as ``rigid_flow_dense(camera, w, v, inverse_depth)`` (one numba
-        pass: about 0.1 ms at 346 x 260 against 0.9 ms for the numpy expression it replaced)."""
+    def flow(self, w, v=None, inverse_depth=None, dtype=np.float64) -> np.ndarray:
+        """The same (2, H, W) field as ``rigid_flow_dense(camera, w, v, inverse_depth)`` (one numba pass:
+        about 0.1 ms at 346 x 260 against 0.9 ms for the numpy expression it replaced), computed in
+        float64 and stored as ``dtype`` (float64 or float32: the same values as ``.astype(float32)``)."""
+        dtype = np.dtype(dtype)
+        if dtype not in (np.float64, np.float32):
+            raise ValueError(f"dtype must be float64 or float32, got {dtype}")
         h, wd = self.shape
         w = _vec3(w, "w")
         if v is None:
@@ -216,7 +220,7 @@ class DenseRigidBasis:
             v3 = _vec3(v, "v")
             rho = np.asarray(0.0 if inverse_depth is None else inverse_depth, np.float64)
             rho = np.ascontiguousarray(np.broadcast_to(rho, (h, wd)).ravel()) if rho.ndim else rho.reshape(1)
-        out = np.empty((2, h * wd))
+        out = np.empty((2, h * wd), dtype)
         _dense_rigid_kernel(self._rot, self._trans, w, v3, rho, v is not None, out)
         return out.reshape(2, h, wd)
 

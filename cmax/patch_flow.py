@@ -350,8 +350,7 @@ class PatchFlowSolver:
             xs = np.ascontiguousarray((x[sel] + m + 0.5) * scale - 0.5)
             ys = np.ascontiguousarray((y[sel] + m + 0.5) * scale - 0.5)
             ts, ps = np.ascontiguousarray(tau[sel]), np.ascontiguousarray(pol[sel])
-            zero = np.zeros(xs.shape[0])
-            value = loss(xs, ys, ts, ps, zero, zero, grad=False)
+            value = loss.zero_flow(xs, ys, ts, ps)
             z = max(1.0, float(loss.last_touched))
             zero_loss = value / z
             if cache is not None:
@@ -443,8 +442,7 @@ class PatchFlowSolver:
         sub = _subset(level, sel)
         # the level's objective (data / z + smoothness) times z / (the subset's cells at zero flow): of
         # order one like the other levels' (L-BFGS's ftol is relative to max(|f|, 1))
-        zero = np.zeros(sub.x.shape[0])
-        sub.loss(sub.x, sub.y, sub.tau, sub.pol, zero, zero, grad=False)
+        sub.loss.zero_flow(sub.x, sub.y, sub.tau, sub.pol)
         factor = level.z / max(1.0, float(sub.loss.last_touched))
         ai = np.flatnonzero(np.concatenate([active.ravel(), active.ravel()]))
         full = params.ravel().astype(np.float64)

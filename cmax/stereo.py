@@ -332,7 +332,7 @@ class StereoEgomotionSolver:
                 refined = None  # the matched depth explains the events clearly worse than the monocular one
             if refined is not None:
                 omega, vel, loss_after = refined
-                flow_out = self.mono._dense().flow(omega, vel, inverse_depth).astype(np.float32)
+                flow_out = self.mono._dense().flow(omega, vel, inverse_depth, dtype=np.float32)
             extras["stereo_motion_refined"] = np.int64(refined is not None)
         return replace(mono, angular_velocity_rad_per_s=omega, linear_velocity=vel, flow_px_per_s=flow_out,
                        loss_after=loss_after, inverse_depth=inverse_depth.astype(np.float32), metric=True,

@@ -113,7 +113,7 @@ def egodepth_baseline(like: SolveResult, stats: TrainingStatistics, camera: Pinh
     k = len(like)
     ok = like.ok
     v = np.asarray(stats.mean_velocity_m_per_s, np.float64)
-    flow = DenseRigidBasis(camera).flow(np.zeros(3), v, 1.0 / stats.mean_depth_m).astype(np.float32)
+    flow = DenseRigidBasis(camera).flow(np.zeros(3), v, 1.0 / stats.mean_depth_m, dtype=np.float32)
     flows = np.zeros((k, 2, h, w), np.float32)
     flows[ok] = flow
     ang = np.where(ok[:, None], 0.0, np.nan) * np.ones((k, 3))

@@ -381,3 +381,25 @@ def test_linear_field_equals_flow_then_chain_rule():
         assert b[0] == pytest.approx(a[0], rel=1e-12)
         np.testing.assert_allclose(b[1], a[1], rtol=1e-10, atol=1e-14)
         assert np.count_nonzero(b[1]) == 5
+
+
+@pytest.mark.parametrize("normalize", ["none", "touched", "soft"])
+@pytest.mark.parametrize("refs", [(0.0, 1.0), (0.0, 0.5, 1.0), (0.3,)])
+def test_zero_flow_is_the_call_at_zero_flow_bit_for_bit(normalize, refs):
+    rng = np.random.default_rng(7)
+    n = 3000
+    x = rng.uniform(-2.0, 41.0, n)  # some events on and beyond the border
+    y = rng.uniform(-2.0, 31.0, n)
+    x[:500] = np.round(x[:500])  # integer coordinates too (touching fewer cells)
+    tau = rng.random(n)
+    pol = rng.integers(0, 2, n)
+    a = TimestampLoss((30, 40), refs, 0.05, normalize)
+    b = TimestampLoss((30, 40), refs, 0.05, normalize)
+    zero = np.zeros(n)
+    expected = a(x, y, tau, pol, zero, zero, grad=False)
+    assert b.zero_flow(x, y, tau, pol) == expected
+    np.testing.assert_array_equal(b.last_losses, a.last_losses)
+    np.testing.assert_array_equal(b.last_counts, a.last_counts)
+    assert not b._s1.any() and not b._st.any()  # the workspace is left zeroed
+    moved = b(x, y, tau, pol, zero + 0.7, zero - 0.2, grad=False)
+    assert moved == a(x, y, tau, pol, zero + 0.7, zero - 0.2, grad=False)

@@ -139,3 +139,9 @@ def test_dense_basis_equals_rigid_flow_dense():
     # one inverse depth for every pixel (the constant-depth baseline's call), and v without a depth
     np.testing.assert_allclose(basis.flow(w, v, 0.5), rigid_flow_dense(CAM, w, v, 0.5), rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(basis.flow(w, v), rigid_flow_dense(CAM, w, v), rtol=1e-12, atol=1e-12)
+    # stored as float32: the float64 field rounded, as astype would
+    f32 = basis.flow(w, v, rho, dtype=np.float32)
+    assert f32.dtype == np.float32
+    np.testing.assert_array_equal(f32, basis.flow(w, v, rho).astype(np.float32))
+    with pytest.raises(ValueError, match="dtype"):
+        basis.flow(w, dtype=np.int32)

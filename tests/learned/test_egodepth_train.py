@@ -155,8 +155,10 @@ def test_kept_checkpoint_matches_its_recipe():
     ckpt = load_egodepth_checkpoint(folder / "egodepth_quarter_sim.pt")
     recipe = EgoDepthConfig.from_toml(folder / "egodepth_quarter_sim.toml")
     assert ckpt["arch"] == recipe.architecture() and ckpt["step"] == recipe.steps
-    saved = {k: v for k, v in ckpt["config"].items() if k not in ("teacher_files", "calib")}
-    assert saved == {k: v for k, v in recipe.to_dict().items() if k not in ("teacher_files", "calib")}
+    # paths, and how the run was executed (threads: added after the checkpoint was trained), aside
+    skip = ("teacher_files", "calib", "threads")
+    saved = {k: v for k, v in ckpt["config"].items() if k not in skip}
+    assert saved == {k: v for k, v in recipe.to_dict().items() if k not in skip}
     assert ckpt["cameras"]["right"]["baseline_m"] > 0 and ckpt["cameras"]["left"]["sensor_size"] == [130, 173]
     model = egodepth_model_from_checkpoint(ckpt)
     out = model(torch.zeros(1, recipe.num_bins, 64, 64))
