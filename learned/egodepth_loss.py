@@ -32,7 +32,10 @@ network's disparity ``d_c,s`` (px of the scale's grid) and pose of that camera's
   mean over events, both cameras and both reference times of how far (px) each warped event lies
   outside the image, 0 for events inside. Without it, both the timestamp loss and the census of the
   count images are smallest when the flow pushes every event off the image, a solution that
-  CPU-sized training runs fell into (``learned/train_egodepth.py``).
+  CPU-sized training runs fell into (``learned/train_egodepth.py``). With ``outside_margin_px`` = m > 0
+  only the distance beyond m px outside the image counts: a forward motion expands the events past the
+  crop's edges, and with the GT depth and pose of the half-scale training drive (m = 0, weight 1) the
+  total was lowest at half the true translation (``benchmarks/README.md``).
 
 Dither (``dither_px`` > 0): the event coordinates used by the temporal and stereo terms are moved by
 a fixed, seeded sub-pixel offset, uniform in ``[-dither_px / 2, dither_px / 2)`` per axis (event ``i``
@@ -88,7 +91,7 @@ def egodepth_loss(out_left: Mapping, out_right: Mapping, batch: Mapping, num_bin
                   census_window: int = 7, census_beta: float = 0.1, charbonnier_eps: float = 1e-3,
                   smooth_eps: float = 1e-3, stereo_tau_ref: float = 0.5,
                   dither_px: float = 0.0, dither_seed: int = 0, stereo_resolution: str = "input",
-                  lambda_outside: float = 0.0,
+                  lambda_outside: float = 0.0, outside_margin_px: float = 0.0,
                   scale_weights: Sequence[float] | None = None,
                   tau_refs: Sequence[float] = (0.0, 1.0), eps: float = 1e-9, normalize: bool | str = True,
                   backend: str = "auto") -> dict[str, Tensor]:
@@ -107,6 +110,7 @@ def egodepth_loss(out_left: Mapping, out_right: Mapping, batch: Mapping, num_bin
         smooth_eps: of the disparity smoothness. stereo_tau_ref: deblurring time of the count images.
         dither_px, dither_seed: the coordinates' sub-pixel dither (0: none; see the module docstring).
         lambda_outside: weight of the ``outside`` term (0: off; see the module docstring).
+        outside_margin_px: the distance outside the image that the ``outside`` term does not count (px).
         stereo_resolution: ``"scale"`` (count images, census and warp on each scale's grid) or ``"input"``
             (every scale's disparity upsampled to the input grid first; see the module docstring).
         scale_weights, tau_refs, eps, normalize, backend: as :func:`learned.losses.flow_loss`.
@@ -131,6 +135,8 @@ def egodepth_loss(out_left: Mapping, out_right: Mapping, batch: Mapping, num_bin
         raise ValueError(f"num_bins must be >= 2, got {num_bins}")
     if not (lambda_outside >= 0 and math.isfinite(lambda_outside)):
         raise ValueError(f"lambda_outside must be a finite number >= 0, got {lambda_outside}")
+    if not (outside_margin_px >= 0 and math.isfinite(outside_margin_px)):
+        raise ValueError(f"outside_margin_px must be a finite number >= 0, got {outside_margin_px}")
     if stereo_resolution not in STEREO_RESOLUTIONS:
         raise ValueError(f"stereo_resolution must be one of {STEREO_RESOLUTIONS}, got {stereo_resolution!r}")
     disp_l, disp_r = list(out_left["disparity"]), list(out_right["disparity"])
@@ -186,7 +192,7 @@ def egodepth_loss(out_left: Mapping, out_right: Mapping, batch: Mapping, num_bin
             if lambda_outside > 0:
                 for ref in tau_refs:
                     outside = outside + _outside_px(x + (float(ref) - tau) * u, y + (float(ref) - tau) * v,
-                                                    size) / (2 * len(tau_refs))
+                                                    size, float(outside_margin_px)) / (2 * len(tau_refs))
             dt = float(stereo_tau_ref) - tau
             xs = (x + dt * u + 0.5) * scale_x - 0.5
             ys = (y + dt * v + 0.5) * scale_y - 0.5
@@ -251,8 +257,9 @@ def disparity_teacher_loss(out_left: Mapping, batch: Mapping) -> Tensor:
     return total / len(disp)
 
 
-def _outside_px(xw: Tensor, yw: Tensor, size: tuple[int, int]) -> Tensor:
-    """Mean over events of the L1 distance (px) of warped positions outside ``[0, W-1] x [0, H-1]``."""
+def _outside_px(xw: Tensor, yw: Tensor, size: tuple[int, int], margin: float = 0.0) -> Tensor:
+    """Mean over events of the L1 distance (px) of warped positions outside ``[-m, W-1+m] x [-m, H-1+m]``."""
     h, w = size
-    d = F.relu(-xw) + F.relu(xw - (w - 1)) + F.relu(-yw) + F.relu(yw - (h - 1))
+    m = float(margin)
+    d = F.relu(-xw - m) + F.relu(xw - (w - 1) - m) + F.relu(-yw - m) + F.relu(yw - (h - 1) - m)
     return d.mean() if d.numel() else d.sum()

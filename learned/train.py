@@ -387,12 +387,15 @@ def _set_rng_states(states: dict) -> None:
     torch.set_rng_state(states["torch"])
 
 
-def _differences(old: dict, new: dict) -> list[str]:
+def _differences(old: dict, new: dict, defaults: dict | None = None) -> list[str]:
+    """The settings that differ; a field missing from ``old`` (added after that run was started) counts
+    as its default from ``defaults``."""
+    defaults = defaults or {}
     out = []
     for key in sorted(set(old) | set(new)):
         if key in _RESUMABLE_CHANGES:
             continue
-        a, b = old.get(key, "<missing>"), new.get(key, "<missing>")
+        a, b = old.get(key, defaults.get(key, "<missing>")), new.get(key, "<missing>")
         if a != b:
             out.append(f"{key}: checkpoint {a!r}, now {b!r}")
     return out
@@ -533,7 +536,7 @@ def check_resume(run_dir: Path, resume: bool, arch: dict, config, checkpoint_for
     if ckpt["arch"] != arch:
         raise CheckpointError(f"{ckpt_path}: the checkpoint is of another architecture {ckpt['arch']}, the "
                               f"config gives {arch}; use the run's own config or another run folder")
-    diffs = _differences(ckpt["config"], config.to_dict())
+    diffs = _differences(ckpt["config"], config.to_dict(), type(config)().to_dict())
     if diffs:
         raise CheckpointError(f"{ckpt_path}: the checkpoint was trained with another config ("
                               + "; ".join(diffs) + "); resume with the run's own config")

@@ -41,6 +41,16 @@ landscape; numbers in the closing notes of the learned-egodepth issue):
     term fell to 0.28-0.30 px. Held out: error at 10 m 1.51 and 1.38 m (baseline 12.0 m, classical
     solver 1.08 m), log-depth correlation 0.81 and 0.66 per window. ARPE stayed at 49 deg.
   The kept checkpoint and its table are in ``learned/checkpoints/README.md``.
+* why the pose stays wrong (2026-12-13, 20:00-20:40 UTC): the kept network's pose head outputs one
+  direction for every window (std 0.007 of the unit vector over s23's windows), 50 deg off, at 1.25 m/s
+  against the GT's 8 m/s; 57 of the first pose stage's 64 channels never fire. With the GT depth and
+  pose of eight s20 training samples the total loss (the recipe's weights) is lowest at half the GT
+  translation: the ``outside`` term (0.21 there) grows as the forward motion expands the events past
+  the crop. With ``outside_margin_px = 4`` it is lowest at the GT (and the GT direction beats it turned
+  by 30-90 deg either way). Retrained from the kept recipe: margin 4, ARPE 37.3 deg on s23 and 37.9 on
+  s24 (49.5 and 50.0 kept), depth at 10 m 1.38 / 1.15 m (1.51 / 1.24), ARRE 0.0019 / 0.0020 rad, but
+  the direction is still one constant; a leaky-ReLU pose head (slope 0.1, margin 0): 64 deg;
+  ``translation_scale = 0.5``: 53 deg and 6.4 m at 10 m. None replaced the kept checkpoint.
 
 Checkpoints: format :data:`CHECKPOINT_FORMAT` (``"cmax-egodepth-checkpoint-v1"``), with the training
 cameras (``cameras``: left and right ``fx, fy, cx, cy, baseline_m``) so that prediction can turn
@@ -103,7 +113,8 @@ class EgoDepthConfig(TrainConfig):
     ``lambda_smooth``: lambda_2, lambda_3, lambda_4 (the paper: 1.0, 0.1, 0.2). ``census_window``,
     ``census_beta``, ``charbonnier_eps``, ``stereo_tau_ref``, ``dither_px`` (the events' sub-pixel dither,
     seeded by ``seed``), ``stereo_resolution`` (``"input"`` or ``"scale"``: the grid of each scale's census
-    term), ``lambda_outside`` (the weight of the loss's ``outside`` term, not in the paper; 0: off):
+    term), ``lambda_outside`` (the weight of the loss's ``outside`` term, not in the paper; 0: off) and
+    ``outside_margin_px`` (the distance outside the crop it does not count):
     :func:`learned.egodepth_loss.egodepth_loss`.
     ``init_disparity_fraction``, ``rotation_scale``, ``translation_scale``: the network
     (:class:`learned.egodepth_network.EgoDepthNet`; its disparity scale is the crop width). ``rectify``:
@@ -131,6 +142,7 @@ class EgoDepthConfig(TrainConfig):
     dither_px: float = 1.0
     stereo_resolution: str = "input"
     lambda_outside: float = 0.0
+    outside_margin_px: float = 0.0
     rectify: bool = False
     max_time_offset_s: float = 0.1
 
@@ -142,11 +154,11 @@ class EgoDepthConfig(TrainConfig):
 
         for name in ("lambda_stereo", "lambda_consistency", "lambda_outside", "census_beta", "charbonnier_eps",
                      "rotation_scale", "translation_scale", "max_time_offset_s", "stereo_tau_ref",
-                     "init_disparity_fraction", "dither_px"):
+                     "init_disparity_fraction", "dither_px", "outside_margin_px"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 bad(name, "must be a finite number")
-        for name in ("lambda_stereo", "lambda_consistency", "dither_px", "lambda_outside"):
+        for name in ("lambda_stereo", "lambda_consistency", "dither_px", "lambda_outside", "outside_margin_px"):
             if getattr(self, name) < 0:
                 bad(name, "must be >= 0")
         for name in ("census_beta", "charbonnier_eps", "rotation_scale", "translation_scale", "max_time_offset_s"):
@@ -318,7 +330,7 @@ def _loss_fn(out_left, out_right, batch, config: EgoDepthConfig, step: int = 0) 
                          charbonnier_eps=config.charbonnier_eps, smooth_eps=config.smooth_eps,
                          stereo_tau_ref=config.stereo_tau_ref, dither_px=config.dither_px,
                          dither_seed=config.seed, stereo_resolution=config.stereo_resolution,
-                         lambda_outside=config.lambda_outside,
+                         lambda_outside=config.lambda_outside, outside_margin_px=config.outside_margin_px,
                          eps=config.loss_eps, normalize=config.loss_normalize, backend=config.backend)
     if config.teacher_weight > 0:  # logged every step, weighted while its weight lasts
         w = teacher_weight_at(config, step)

@@ -172,6 +172,21 @@ def test_stereo_term_on_the_input_grid_is_lowest_at_the_true_disparity_at_every_
         egodepth_loss(out, out, b, 5, stereo_resolution="coarse")
 
 
+def _naive_outside(b, disp, pose, margin):
+    """The ``outside`` term written out: the mean over both cameras and reference times 0 and 1 of each
+    event's L1 distance beyond ``margin`` px outside the 32 x 64 image."""
+    total = 0.0
+    for cam in ("left", "right"):
+        _, uv = camera_flow_at_events(disp, pose, b[cam], b["intrinsics_left"], b["baseline_m"], 5, (32, 64))
+        x, y, tau = b[cam]["x"].numpy(), b[cam]["y"].numpy(), b[cam]["tau"].numpy()
+        for ref in (0.0, 1.0):
+            xw = x + (ref - tau) * uv[:, 0].numpy()
+            yw = y + (ref - tau) * uv[:, 1].numpy()
+            total += np.mean(np.maximum(-xw - margin, 0) + np.maximum(xw - 63 - margin, 0)
+                             + np.maximum(-yw - margin, 0) + np.maximum(yw - 31 - margin, 0))
+    return total / 4
+
+
 def test_outside_term_measures_how_far_warped_events_leave_the_image():
     """lambda_outside > 0 logs ``outside``: the mean over events, cameras and reference times of the L1
     distance outside the image (0 inside), and adds it to the total with its weight; off by default."""
@@ -186,19 +201,23 @@ def test_outside_term_measures_how_far_warped_events_leave_the_image():
     pose = torch.tensor([[0.0, 0.0, 0.0, 0.5, 0.0, 0.0]], dtype=torch.float64)  # sideways: a large flow
     moving = {"disparity": disp, "pose": pose}
     terms = egodepth_loss(moving, moving, b, 5, census_window=3, lambda_outside=2.0, backend="torch")
-    naive = 0.0
-    for cam in ("left", "right"):
-        _, uv = camera_flow_at_events(disp[-1], pose, b[cam], b["intrinsics_left"], b["baseline_m"], 5, (32, 64))
-        x, y, tau = b[cam]["x"].numpy(), b[cam]["y"].numpy(), b[cam]["tau"].numpy()
-        for ref in (0.0, 1.0):
-            xw = x + (ref - tau) * uv[:, 0].numpy()
-            yw = y + (ref - tau) * uv[:, 1].numpy()
-            naive += np.mean(np.maximum(-xw, 0) + np.maximum(xw - 63, 0) + np.maximum(-yw, 0) + np.maximum(yw - 31, 0))
-    assert terms["outside_1"].item() == pytest.approx(naive / 4, rel=1e-12) and naive > 1.0
+    naive = _naive_outside(b, disp[-1], pose, 0.0)
+    assert terms["outside_1"].item() == pytest.approx(naive, rel=1e-12) and naive > 0.25
     without = egodepth_loss(moving, moving, b, 5, census_window=3, backend="torch")
     assert terms["loss"].item() == pytest.approx(without["loss"].item() + 2.0 * terms["outside"].item(), rel=1e-12)
     with pytest.raises(ValueError, match="lambda_outside"):
         egodepth_loss(moving, moving, b, 5, lambda_outside=-1.0)
+    # with a margin only the distance beyond it counts
+    for margin in (0.5, 3.0):
+        m = egodepth_loss(moving, moving, b, 5, census_window=3, lambda_outside=2.0, outside_margin_px=margin,
+                          backend="torch")
+        assert m["outside_1"].item() == pytest.approx(_naive_outside(b, disp[-1], pose, margin), rel=1e-12)
+        assert m["outside"].item() < terms["outside"].item()
+    huge = egodepth_loss(moving, moving, b, 5, census_window=3, lambda_outside=2.0, outside_margin_px=1e3,
+                         backend="torch")
+    assert huge["outside"].item() == 0.0
+    with pytest.raises(ValueError, match="outside_margin_px"):
+        egodepth_loss(moving, moving, b, 5, lambda_outside=1.0, outside_margin_px=-1.0)
 
 
 def test_consistency_uses_each_scales_own_principal_point_offset():

@@ -111,6 +111,8 @@ def test_config_checks(seq, tmp_path):
         EgoDepthConfig(random_flip=True)
     with pytest.raises(ValueError, match="EgoDepthConfig.stereo_resolution"):
         EgoDepthConfig(stereo_resolution="coarse")
+    with pytest.raises(ValueError, match="EgoDepthConfig.outside_margin_px"):
+        EgoDepthConfig(outside_margin_px=-1.0)
     with pytest.raises(TypeError, match="train_egodepth"):
         train(EgoDepthConfig(**BASE, calib=str(seq["calib_dir"])), seq["data"], tmp_path / "f", progress=False)
     path = tmp_path / "cfg.toml"
@@ -155,10 +157,13 @@ def test_kept_checkpoint_matches_its_recipe():
     ckpt = load_egodepth_checkpoint(folder / "egodepth_quarter_sim.pt")
     recipe = EgoDepthConfig.from_toml(folder / "egodepth_quarter_sim.toml")
     assert ckpt["arch"] == recipe.architecture() and ckpt["step"] == recipe.steps
-    # paths, and how the run was executed (threads: added after the checkpoint was trained), aside
-    skip = ("teacher_files", "calib", "threads")
+    # paths aside; a field added after the checkpoint was trained must hold its default in the recipe
+    skip = ("teacher_files", "calib")
     saved = {k: v for k, v in ckpt["config"].items() if k not in skip}
-    assert saved == {k: v for k, v in recipe.to_dict().items() if k not in skip}
+    now = {k: v for k, v in recipe.to_dict().items() if k not in skip}
+    defaults = EgoDepthConfig().to_dict()
+    assert saved == {k: v for k, v in now.items() if k in saved}
+    assert {k: v for k, v in now.items() if k not in saved} == {k: defaults[k] for k in now if k not in saved}
     assert ckpt["cameras"]["right"]["baseline_m"] > 0 and ckpt["cameras"]["left"]["sensor_size"] == [130, 173]
     model = egodepth_model_from_checkpoint(ckpt)
     out = model(torch.zeros(1, recipe.num_bins, 64, 64))

@@ -304,3 +304,19 @@ def test_threads_setting(straight, sim_file, tmp_path, monkeypatch):
                 progress=False)
     assert out["start_step"] == 6 and out["steps"] == 8
     assert calls == [1, before] and torch.get_num_threads() == before
+
+
+def test_resume_of_a_run_saved_before_a_field_existed(straight, sim_file, tmp_path):
+    """A run whose checkpoint predates a config field resumes while the field keeps its default (and is
+    refused when it does not)."""
+    _, run = straight
+    shutil.copytree(run, tmp_path / "run")
+    ckpt_path = tmp_path / "run" / "checkpoint.pt"
+    ckpt = torch.load(ckpt_path, weights_only=False)
+    del ckpt["config"]["val_region"], ckpt["config"]["teacher_steps"]  # as if saved by an older version
+    torch.save(ckpt, ckpt_path)
+    with pytest.raises(CheckpointError, match="teacher_steps"):
+        train(dataclasses.replace(CFG, steps=7, teacher_steps=5), sim_file, tmp_path / "run", resume=True,
+              progress=False)
+    out = train(dataclasses.replace(CFG, steps=7), sim_file, tmp_path / "run", resume=True, progress=False)
+    assert out["start_step"] == 6 and out["steps"] == 7
