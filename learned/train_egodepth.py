@@ -47,9 +47,11 @@ landscape; numbers in the closing notes of the learned-egodepth issue):
   pose of eight s20 training samples the total loss (the recipe's weights) is lowest at half the GT
   translation: the ``outside`` term (0.21 there) grows as the forward motion expands the events past
   the crop. With ``outside_margin_px = 4`` it is lowest at the GT (and the GT direction beats it turned
-  by 30-90 deg either way). Retrained from the kept recipe: margin 4, ARPE 37.3 deg on s23 and 37.9 on
-  s24 (49.5 and 50.0 kept), depth at 10 m 1.38 / 1.15 m (1.51 / 1.24), ARRE 0.0019 / 0.0020 rad, but
-  the direction is still one constant; a leaky-ReLU pose head (slope 0.1, margin 0): 64 deg;
+  by 30-90 deg either way). Retrained from the kept recipe with margin 4: seed 0, ARPE 37.3 deg on s23
+  and 37.9 on s24 (49.5 and 50.0 kept), depth at 10 m 1.38 / 1.15 m (1.51 / 1.24), ARRE 0.0019 / 0.0020
+  rad, but the direction still one constant; seed 1, ARPE 16.9 / 17.3 deg and flow AEE 1.30 / 1.13 px
+  (1.60 / 1.47 kept), but the depth 7.5 / 7.2 m off at 10 m; a leaky-ReLU pose head (slope 0.1, margin
+  0): 64 deg;
   ``translation_scale = 0.5``: 53 deg and 6.4 m at 10 m. None replaced the kept checkpoint.
 
 Checkpoints: format :data:`CHECKPOINT_FORMAT` (``"cmax-egodepth-checkpoint-v1"``), with the training
