@@ -30,15 +30,11 @@ from cmax.camera import PinholeCamera
 from cmax.mvsec import MvsecData
 from cmax.stereo import StereoEgomotionSolver
 from eval.calibration import find_camchain, read_camchain
-from eval.metrics import pose_at, relative_pose
+from eval.metrics import arpe_deg, pose_at, relative_pose
 from eval.mvsec_gt import MvsecGT
 from learned.egodepth_geometry import rotation_matrix_to_rotvec
 
 __all__ = ["main", "pose_loss_floor"]
-
-
-def _angle_deg(a, b) -> float:
-    return float(np.degrees(np.arccos(np.clip(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)), -1.0, 1.0))))
 
 
 def pose_loss_floor(data_path, gt_path, calib, dt: int = 1, step: int = 4, min_events: int = 1000) -> dict:
@@ -76,10 +72,10 @@ def pose_loss_floor(data_path, gt_path, calib, dt: int = 1, step: int = 4, min_e
             w = rotation_matrix_to_rotvec(rel[:3, :3][None])[0] / dur
             out = solver.refine_with_depth(ev, t0, t1, rho, w, t_gt / dur)
             at_start += out is None
-            from_gt.append(0.0 if out is None else _angle_deg(out[1], t_gt))
+            from_gt.append(0.0 if out is None else arpe_deg(out[1], t_gt))
             out = solver.refine_with_depth(ev, t0, t1, rho, np.zeros(3), mean_dir * np.linalg.norm(t_gt) / dur)
-            from_mean.append(_angle_deg(mean_dir, t_gt) if out is None else _angle_deg(out[1], t_gt))
-            baseline.append(_angle_deg(mean_dir, t_gt))
+            from_mean.append(arpe_deg(mean_dir, t_gt) if out is None else arpe_deg(out[1], t_gt))
+            baseline.append(arpe_deg(mean_dir, t_gt))
         return {"from_gt": np.array(from_gt), "from_mean": np.array(from_mean), "mean_direction": np.array(baseline),
                 "at_start": at_start, "windows": len(cases)}
     finally:

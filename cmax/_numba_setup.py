@@ -79,6 +79,7 @@ def drop_stale_caches(package_dir, package: str) -> list[str]:
     deps = {m: _imported_modules(src.decode("utf-8", "replace"), package) & sources.keys()
             for m, src in sources.items()}
     deleted: list[str] = []
+    caches = _cache_dirs(root)
     for module, src in sources.items():
         if not _CACHED_KERNEL.search(src):
             continue
@@ -91,7 +92,7 @@ def drop_stale_caches(package_dir, package: str) -> list[str]:
         for m in sorted(closure):
             digest.update(m.encode() + b"\0" + hashlib.sha256(sources[m]).digest())
         fingerprint = digest.hexdigest()
-        for k, cache in enumerate(_cache_dirs(root)):
+        for k, cache in enumerate(caches):
             stamp = cache / (module + _STAMP)
             try:
                 if k == 0:  # the in-tree cache, which numba creates at the first import anyway

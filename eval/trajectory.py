@@ -30,7 +30,8 @@ from eval.figures import FigureError, save_figure_png
 from eval.metrics import pose_at, relative_pose
 from eval.mvsec_gt import MvsecGT
 
-__all__ = ["compare_trajectories", "save_trajectory_comparison_figure", "trajectory_from_result"]
+__all__ = ["compare_trajectories", "result_trajectories", "save_trajectories_figure",
+           "save_trajectory_comparison_figure", "trajectory_from_result"]
 
 _SCALES = ("metric", "gt")
 
@@ -160,20 +161,31 @@ def save_trajectory_comparison_figure(path: str | os.PathLike, gt_xyz, estimates
     return save_figure_png(fig, path)
 
 
-def compare_trajectories(gt_path: str | os.PathLike, results: Mapping[str, str | os.PathLike | tuple],
-                         out_png: str | os.PathLike, title: str | None = None) -> Path:
-    """Write the comparison figure of the GT and each result's chained trajectory.
+def result_trajectories(gt_path: str | os.PathLike, results: Mapping[str, str | os.PathLike | tuple]) -> dict:
+    """``{label: (gt_xyz, est_xyz, ts)}``: :func:`trajectory_from_result` of each result file.
 
     ``results``: ``{label: result file}`` (metric scale) or ``{label: (result file, scale)}`` with scale
-    ``"metric"`` or ``"gt"``. The GT curve is the one of the longest chain.
+    ``"metric"`` or ``"gt"``.
     """
-    estimates, best = {}, None
+    out = {}
     for label, spec in results.items():
         path, scale = (spec, "metric") if isinstance(spec, (str, os.PathLike)) else spec
-        gt_xyz, est_xyz, ts = trajectory_from_result(path, gt_path, scale)
-        estimates[label] = (est_xyz, ts)
-        if best is None or gt_xyz.shape[0] > best[0].shape[0]:
-            best = (gt_xyz, ts)
-    if best is None:
+        out[label] = trajectory_from_result(path, gt_path, scale)
+    return out
+
+
+def save_trajectories_figure(out_png: str | os.PathLike, trajectories: Mapping[str, tuple],
+                             title: str | None = None) -> Path:
+    """The comparison figure of :func:`result_trajectories`' output; the GT curve is the longest chain's."""
+    if not trajectories:
         raise FigureError("results: at least one result file is needed")
-    return save_trajectory_comparison_figure(out_png, best[0], estimates, best[1], title)
+    gt_xyz, _, ts = max(trajectories.values(), key=lambda t: t[0].shape[0])
+    estimates = {label: (est, t) for label, (_, est, t) in trajectories.items()}
+    return save_trajectory_comparison_figure(out_png, gt_xyz, estimates, ts, title)
+
+
+def compare_trajectories(gt_path: str | os.PathLike, results: Mapping[str, str | os.PathLike | tuple],
+                         out_png: str | os.PathLike, title: str | None = None) -> Path:
+    """Write the comparison figure of the GT and each result's chained trajectory (``results`` as
+    :func:`result_trajectories`; the GT curve is the one of the longest chain)."""
+    return save_trajectories_figure(out_png, result_trajectories(gt_path, results), title)

@@ -691,7 +691,7 @@ def _add_trajectory(p: argparse.ArgumentParser) -> None:
 def _run_trajectory(args) -> int:
     from eval.figures import FigureError
     from eval.mvsec_gt import MvsecGTError
-    from eval.trajectory import compare_trajectories, trajectory_from_result
+    from eval.trajectory import result_trajectories, save_trajectories_figure
 
     results = {}
     for spec in args.pred:
@@ -709,9 +709,9 @@ def _run_trajectory(args) -> int:
             raise CliError(f"--pred {spec!r}: {rest}: no such file")
         results[label] = (rest, scale)
     try:
-        out = compare_trajectories(args.gt, results, args.out, args.title)
-        for label, (path, scale) in results.items():
-            gt_xyz, est, _ = trajectory_from_result(path, args.gt, scale)
+        trajectories = result_trajectories(args.gt, results)
+        out = save_trajectories_figure(args.out, trajectories, args.title)
+        for label, (gt_xyz, est, _) in trajectories.items():
             drift = float(np.linalg.norm(est[-1] - gt_xyz[-1]))
             length = float(np.sum(np.linalg.norm(np.diff(gt_xyz, axis=0), axis=1)))
             print(f"cmax trajectory: {label}: {est.shape[0]} poses, end point {drift:.3f} m from the GT "
