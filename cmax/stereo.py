@@ -19,7 +19,12 @@ direction's error). With the depth known, the rigid flow ``Bu w + rho Au v`` is 
 starting from the monocular ``w`` and ``v = speed v_1`` (speed: the median over the matched event
 pixels of ``rho_1 / rho``), L-BFGS-B on the timestamp loss refines the six parameters
 (``refine_motion``), which makes ``v`` metric and corrects the monocular direction; the dense flow is
-then the rigid flow of the refined motion and the matched depth. The refinement is kept where its
+then the rigid flow of the refined motion and the matched depth. The monocular direction can lie in
+another basin of this loss, so the refinement also starts from a **direction search**: 64 directions
+(:func:`cmax.rigid_fit.sphere_directions`) at median translational flows of 0.5, 1.5 and 4 px per window,
+with the refined start's rotation and with none, are scored on 7,500 events; the three best whose
+translations lie more than 20 deg apart are refined like the start, and the lowest minimum wins
+(measured below; ``refine_search_keep = 0`` turns it off). The refinement is kept where its
 timestamp loss is at most ``refine_max_loss_increase`` (1 %) above the monocular solution's (which has
 a free depth per patch, so it is usually a little lower): where the disparities are sub-pixel the
 matched depth is too coarse for the flow (the half-scale drive of issue 7, 173 x 130 px, median
@@ -50,6 +55,18 @@ method were 38 and 19 m off), indoor dt = 1 0.91 -> 0.55 m / 1.74 -> 0.40 m, dri
 changed cases were 64.6 and 16.2 deg. The refinement on 30,000 events rather than 15,000: driving ARPE
 16.2 -> 9.6 / 23.0 -> 16.2 deg (all events of an indoor dt = 4 window, about 50,000: 21.7 -> 20.0 deg).
 
+The direction search (2026-12-13, 22:00 UTC; the same cases, every window ``cmax evaluate --all-windows``
+scores), ARPE / ARRE / flow AEE without -> with it: indoor dt = 4 22.9 -> 20.5 deg / 0.0021 -> 0.0016
+rad / 0.248 -> 0.231 px (seed 1) and 5.05 -> 4.41 deg / 0.0015 -> 0.0014 / 0.538 -> 0.526 (seed 2);
+indoor dt = 1 62.4 -> 45.6 / 0.0039 -> 0.0033 / 0.538 -> 0.436 and 17.4 -> 18.5 / 0.0012 -> 0.0013 /
+0.238 -> 0.247; driving dt = 1 10.1 -> 5.0 / 0.0046 -> 0.0023 / 0.827 -> 0.668 and 11.4 -> 5.1 / 0.0045
+-> 0.0016 / 0.845 -> 0.557 (mean ARPE of the six 21.5 -> 16.5 deg; the depth is the same). On issue 7's
+held-out half-scale drive (s23, dt = 1): ARPE 34.9 -> 14.7 deg, ARRE 0.0221 -> 0.0067 rad, AEE 0.723
+-> 0.578 px. Tried: the search starts with the refined rotation only (mean ARPE 19.0 deg; driving 5.8
+/ 8.8 deg); the three best refined on the 7,500 events first and only the best of them refined in full
+(20.2 deg). It costs about 0.2-0.7 s per window on 2 cores (a window of 22,000 events: 1.0-1.2 s
+without, 1.4-1.8 s with).
+
 Flags (the monocular result is returned, scale unknown, depth stored as relative): ``no_right_events``
 (fewer than ``min_events`` right events), ``stereo_ambiguous`` (above); and the monocular flags.
 """
@@ -70,6 +87,7 @@ from .loss_kernels import sample, splat
 from .motion_models import rotation_basis, translation_basis
 from .patch_flow import _blas_controller
 from .patch_model import PatchGrid
+from .rigid_fit import sphere_directions
 from .stereo_matching import fill_background, fill_nearest, match_disparity
 
 __all__ = ["DEPTH_FILLS", "DEPTH_METHODS", "DEFAULT_SPEEDS_M_PER_S", "StereoEgomotionSolver"]
@@ -83,6 +101,12 @@ DEPTH_FILLS = ("background", "nearest")
 
 #: Candidate camera speeds of the scale search: 1 cm/s to 30 m/s, 97 steps (about 8.7 % apart).
 DEFAULT_SPEEDS_M_PER_S = np.geomspace(0.01, 30.0, 97)
+
+
+def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    """Angle between two 3-vectors (deg; 180 where either is zero)."""
+    den = float(np.linalg.norm(a) * np.linalg.norm(b))
+    return float(np.degrees(np.arccos(np.clip(float(a @ b) / den, -1.0, 1.0)))) if den > 0 else 180.0
 
 
 def _ncc(a: np.ndarray, b: np.ndarray) -> float:
@@ -125,6 +149,11 @@ class StereoEgomotionSolver:
             loss (module docstring), on at most ``refine_max_events`` events (stride subsample) and
             ``refine_max_iter`` iterations; kept where the loss ends at most ``refine_max_loss_increase``
             (relative) above the monocular solution's.
+        refine_search_directions, refine_search_flow_px, refine_search_keep, refine_search_events,
+            refine_search_separation_deg: the direction search of the refinement (module docstring): the
+            directions, the median translational flows (px per window) of each, how many of the best
+            starts are refined (0: no search), on how many events the starts are scored, and how far
+            apart (deg) the kept starts' translations must be.
     """
 
     method = "stereo-egomotion"
@@ -136,7 +165,9 @@ class StereoEgomotionSolver:
                  match_lr_tolerance_px: float | None = 1.0, depth_fill: str = "background",
                  min_matched_fraction: float = 0.2, min_median_ncc: float = 0.7, refine_motion: bool = True,
                  refine_max_events: int = 30000, refine_max_iter: int = 60,
-                 refine_max_loss_increase: float = 0.01) -> None:
+                 refine_max_loss_increase: float = 0.01, refine_search_directions: int = 64,
+                 refine_search_flow_px: tuple = (0.5, 1.5, 4.0), refine_search_keep: int = 3,
+                 refine_search_events: int = 7500, refine_search_separation_deg: float = 20.0) -> None:
         config = EgomotionConfig() if config is None else config
         speeds_m_per_s = DEFAULT_SPEEDS_M_PER_S if speeds_m_per_s is None else speeds_m_per_s
         if left.sensor_size != right.sensor_size:
@@ -193,6 +224,19 @@ class StereoEgomotionSolver:
         if not refine_max_loss_increase >= 0:
             raise ValueError(f"refine_max_loss_increase must be >= 0, got {refine_max_loss_increase}")
         self.refine_max_loss_increase = float(refine_max_loss_increase)
+        flow_px = np.asarray(refine_search_flow_px, dtype=np.float64).ravel()
+        if int(refine_search_keep) < 0 or (int(refine_search_keep) > 0 and (
+                int(refine_search_directions) < 1 or int(refine_search_events) < 1 or flow_px.size < 1
+                or not np.all(flow_px > 0) or not 0 <= refine_search_separation_deg < 180)):
+            raise ValueError("the direction search needs refine_search_keep >= 0 (0: off) and, when on, "
+                             "refine_search_directions >= 1, refine_search_events >= 1, positive "
+                             "refine_search_flow_px and refine_search_separation_deg in [0, 180)")
+        self.refine_search_keep = int(refine_search_keep)
+        self.refine_search_events = int(refine_search_events)
+        self.refine_search_flow_px = tuple(float(f) for f in flow_px)
+        self.refine_search_separation_deg = float(refine_search_separation_deg)
+        self._directions = (sphere_directions(int(refine_search_directions)) if self.refine_search_keep
+                            else np.zeros((0, 3)))
 
     def settings(self) -> dict:
         """The stereo step's settings (plain values, for result-file attributes)."""
@@ -205,7 +249,12 @@ class StereoEgomotionSolver:
                        depth_fill=self.depth_fill,
                        min_matched_fraction=self.min_matched_fraction, min_median_ncc=self.min_median_ncc,
                        refine_motion=self.refine_motion, refine_max_events=self.refine_max_events,
-                       refine_max_iter=self.refine_max_iter, refine_max_loss_increase=self.refine_max_loss_increase)
+                       refine_max_iter=self.refine_max_iter, refine_max_loss_increase=self.refine_max_loss_increase,
+                       refine_search_directions=int(self._directions.shape[0]),
+                       refine_search_flow_px=list(self.refine_search_flow_px),
+                       refine_search_keep=self.refine_search_keep,
+                       refine_search_events=self.refine_search_events,
+                       refine_search_separation_deg=self.refine_search_separation_deg)
         else:
             out.update(patch_px=self.patch_px, speeds_m_per_s=[float(self.speeds[0]), float(self.speeds[-1]),
                                                                  int(self.speeds.size)])
@@ -327,7 +376,7 @@ class StereoEgomotionSolver:
         vel = mono.linear_velocity * speed
         flow_out, loss_after = mono.flow_px_per_s, mono.loss_after
         if self.refine_motion:
-            refined = self._refine_motion(events, t0_s, duration, inverse_depth, omega, vel)
+            refined = self._refine_motion(events, t0_s, duration, inverse_depth, omega, vel, search=True)
             if refined is not None and not refined[2] <= mono.loss_after * (1.0 + self.refine_max_loss_increase):
                 refined = None  # the matched depth explains the events clearly worse than the monocular one
             if refined is not None:
@@ -338,30 +387,27 @@ class StereoEgomotionSolver:
                        loss_after=loss_after, inverse_depth=inverse_depth.astype(np.float32), metric=True,
                        seconds=mono.seconds + time.perf_counter() - start, extras={**mono.extras, **extras})
 
-    def refine_with_depth(self, events: Events, t0_s: float, t1_s: float, inverse_depth, omega, vel):
+    def refine_with_depth(self, events: Events, t0_s: float, t1_s: float, inverse_depth, omega, vel,
+                          search: bool = False):
         """The motion refinement on its own: ``(w [rad/s], v [m/s], loss_after)`` minimising the timestamp
         loss of the left window ``events`` over ``[t0_s, t1_s)`` with the metric ``inverse_depth`` (H, W; 1/m,
-        0 = infinitely far) held fixed, from ``(omega, vel)``; None where the start is already the lowest
-        (or the solve fails). From the GT depth and motion it finds the loss's own minimum nearest the
-        truth (``benchmarks/pose_loss_floor.py``)."""
+        0 = infinitely far) held fixed, from ``(omega, vel)`` (with ``search``, also from the direction
+        search's starts, as the solver does); None where the start is already the lowest (or the solve
+        fails). From the GT depth and motion, without the search, it finds the loss's own minimum nearest
+        the truth (``benchmarks/pose_loss_floor.py``)."""
         rho = np.asarray(inverse_depth, dtype=np.float64)
         if rho.shape != tuple(self.left.sensor_size) or not np.all(np.isfinite(rho)):
             raise ValueError(f"inverse_depth must be finite and {tuple(self.left.sensor_size)}, got {rho.shape}")
-        return self._refine_motion(events, float(t0_s), float(t1_s) - float(t0_s), rho, omega, vel)
+        return self._refine_motion(events, float(t0_s), float(t1_s) - float(t0_s), rho, omega, vel, search)
 
-    def _refine_motion(self, events: Events, t0_s: float, duration: float, inverse_depth: np.ndarray, omega, vel):
-        """(w [rad/s], v [m/s], loss_after) minimising the timestamp loss with ``inverse_depth`` (1/m, dense)
-        held fixed, from ``(omega, vel)``; None where the start is already the lowest or the solve fails.
+    def _rigid_objective(self, win, inverse_depth: np.ndarray, max_events: int):
+        """``(fun, wu, wv, level)``: the timestamp loss of ``max_events`` events of ``win`` (stride subsample)
+        as a function of ``theta = (w, v)`` per window with ``inverse_depth`` held fixed, and its gradient.
 
         With the depth known the rigid flow is linear in the six parameters, ``u = Bu w + rho Au v``
         (per-window units), so each evaluation is one fused kernel call
-        (:meth:`cmax.loss_kernels.TimestampLoss.linear_field`), as the rotation solve's.
-        """
-        mono = self.mono
-        win = mono._prepare(events, t0_s, t0_s + duration)
-        if isinstance(win, str):
-            return None
-        level, xs, ys = mono._level(win, None, 1.0, self.refine_max_events)
+        (:meth:`cmax.loss_kernels.TimestampLoss.linear_field`), as the rotation solve's."""
+        level, xs, ys = self.mono._level(win, None, 1.0, max_events)
         rho = sample(inverse_depth, xs, ys)
         bu, bv = rotation_basis(self.left, xs, ys)
         au, av = translation_basis(self.left, xs, ys)
@@ -373,6 +419,46 @@ class StereoEgomotionSolver:
             value, grad = level.loss.linear_field(level.x, level.y, level.tau, level.pol, idx, wu, idx, wv, theta)
             return value / level.z, grad / level.z
 
+        return fun, wu, wv, level
+
+    def _search_starts(self, win, inverse_depth: np.ndarray, here: np.ndarray, lo: np.ndarray) -> list[np.ndarray]:
+        """The direction search's starts (per-window ``theta``; module docstring): every direction of
+        ``refine_search_directions`` at each flow of ``refine_search_flow_px`` (px per window, the median
+        over the events), with the rotation of ``here`` and with none, scored on ``refine_search_events``
+        events; the ``refine_search_keep`` best whose translations lie more than
+        ``refine_search_separation_deg`` apart."""
+        fun, wu, wv, level = self._rigid_objective(win, inverse_depth, self.refine_search_events)
+        # px of translational flow per metre per window at the scored events, for every direction
+        mag = np.hypot(wu[:, 3:] @ self._directions.T, wv[:, 3:] @ self._directions.T) / level.scale
+        per_metre = np.median(mag, axis=0)
+        rotations = [here[:3], np.zeros(3)] if np.any(here[:3]) else [here[:3]]
+        cands, scores = [], []
+        for d, m in zip(self._directions, per_metre, strict=True):
+            if not m > 0:
+                continue
+            for px in self.refine_search_flow_px:
+                for w0 in rotations:
+                    theta = np.clip(np.concatenate([w0, d * (px / m)]), lo, -lo)
+                    cands.append(theta)
+                    scores.append(fun(theta)[0])
+        kept: list[np.ndarray] = []
+        for j in np.argsort(scores, kind="stable"):
+            if all(_angle_deg(cands[j][3:], k[3:]) > self.refine_search_separation_deg for k in kept):
+                kept.append(cands[j])
+            if len(kept) == self.refine_search_keep:
+                break
+        return kept
+
+    def _refine_motion(self, events: Events, t0_s: float, duration: float, inverse_depth: np.ndarray, omega, vel,
+                       search: bool = False):
+        """(w [rad/s], v [m/s], loss_after) minimising the timestamp loss with ``inverse_depth`` (1/m, dense)
+        held fixed, from ``(omega, vel)`` (and, with ``search``, from the direction search's best starts too:
+        the lowest of the refined minima wins); None where the start is already the lowest or the solve fails."""
+        mono = self.mono
+        win = mono._prepare(events, t0_s, t0_s + duration)
+        if isinstance(win, str):
+            return None
+        fun, wu, wv, level = self._rigid_objective(win, inverse_depth, self.refine_max_events)
         # bounds: per parameter (the others at zero), 90 % of the events' flows within the canvas margin
         # (a bound from the largest flow would hold v to the nearest matched point: 0.1 m per window at
         # MVSEC's baseline, below a car's motion per frame)
@@ -383,12 +469,24 @@ class StereoEgomotionSolver:
         lo = np.array([b[0] if b[0] is not None else -np.inf for b in bounds])
         start = np.clip(start, lo, -lo)
         f0 = fun(start)[0]
-        with _blas_controller().limit(limits=1, user_api="blas"):
-            res = minimize(fun, start, jac=True, method="L-BFGS-B", bounds=bounds,
+        best = None
+
+        def refine(s0):
+            nonlocal best
+            res = minimize(fun, s0, jac=True, method="L-BFGS-B", bounds=bounds,
                            options={"maxiter": self.refine_max_iter, "ftol": 1e-9, "gtol": 1e-12, "maxcor": 10})
-        if not (np.all(np.isfinite(res.x)) and res.fun < f0):
+            if np.all(np.isfinite(res.x)) and res.fun < f0 and (best is None or res.fun < best.fun):
+                best = res
+
+        with _blas_controller().limit(limits=1, user_api="blas"):
+            refine(start)
+            if search and self.refine_search_keep > 0:
+                # the search's starts take the rotation of the refined start (and zero)
+                for s0 in self._search_starts(win, inverse_depth, start if best is None else best.x, lo):
+                    refine(s0)
+        if best is None:
             return None
-        theta = res.x
+        theta = best.x
         full, fx, fy = mono._full_loss(win)
         frho = sample(inverse_depth, fx, fy)
         ru, rv = rotation_basis(self.left, fx, fy)

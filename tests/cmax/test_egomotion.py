@@ -195,6 +195,33 @@ def test_stereo_makes_speed_and_depth_metric(method):
         StereoEgomotionSolver(CAM, right_cam, right, refine_max_loss_increase=-0.1)
 
 
+def test_stereo_direction_search_escapes_a_wrong_start():
+    """The motion refinement with the depth known, from a start pointing backwards: on its own it stops in
+    a minimum 22.7 deg off (measured 2026-12-13); with the direction search (the solver's default) it
+    reaches the truth (3.1 deg; 0.7-3.3 deg from four starts)."""
+    right_cam = PinholeCamera(CAM.fx, CAM.fy, CAM.cx, CAM.cy, SHAPE, baseline_m=1.0)
+    w_true = np.array([0.005, 0.01, -0.01])
+    v_true = np.array([0.6, 0.0, 0.8])
+    yy, xx = np.mgrid[0:SHAPE[0], 0:SHAPE[1]]
+    rho = np.where((abs(xx - 120) < 50) & (abs(yy - 90) < 40), 0.12, 0.03)
+    left = _field_window(rigid_flow_dense(CAM, w_true, v_true, rho), seed=4)
+    solver = StereoEgomotionSolver(CAM, right_cam, None)
+    start = (np.zeros(3), np.array([0.0, 0.0, -1.0]))
+    w0, v0, loss0 = solver.refine_with_depth(left, 0.0, 1.0, rho, *start)
+    assert _angle_deg(v0, v_true) > 12.0
+    w1, v1, loss1 = solver.refine_with_depth(left, 0.0, 1.0, rho, *start, search=True)
+    assert _angle_deg(v1, v_true) < 6.0 and loss1 < loss0
+    assert np.linalg.norm(v1) == pytest.approx(1.0, rel=0.1) and np.linalg.norm(w1 - w_true) < 0.005
+    # off: the start's own minimum
+    off = StereoEgomotionSolver(CAM, right_cam, None, refine_search_keep=0)
+    assert off.settings()["refine_search_directions"] == 0
+    np.testing.assert_allclose(off.refine_with_depth(left, 0.0, 1.0, rho, *start, search=True)[1], v0)
+    for bad in ({"refine_search_keep": -1}, {"refine_search_directions": 0}, {"refine_search_flow_px": (0.0,)},
+                {"refine_search_separation_deg": 180.0}):
+        with pytest.raises(ValueError, match="refine_search"):
+            StereoEgomotionSolver(CAM, right_cam, None, **bad)
+
+
 def test_no_motion_is_flagged_not_diverged():
     win = make_window("static", SHAPE, seed=0)
     for solver in (RotationSolver(CAM), EgomotionSolver(CAM)):
