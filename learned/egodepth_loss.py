@@ -63,7 +63,7 @@ from .losses import charbonnier_smoothness_torch, sample_flow_at_events
 from .stereo_loss import event_count_image, lr_consistency_loss, soft_census_transform_torch, stereo_census_loss
 from .torch_loss import timestamp_loss
 
-__all__ = ["EGODEPTH_TERMS", "camera_flow_at_events", "disparity_teacher_loss", "egodepth_loss"]
+__all__ = ["EGODEPTH_TERMS", "camera_flow_at_events", "disparity_teacher_loss", "egodepth_loss", "pose_teacher_loss"]
 
 EGODEPTH_TERMS = ("temporal", "stereo", "consistency", "smoothness")
 """The loss terms, in the order of the paper's total."""
@@ -255,6 +255,28 @@ def disparity_teacher_loss(out_left: Mapping, batch: Mapping) -> Tensor:
         full = upsample_disparity(d, size)
         total = total + (full[b, 0, yi, xi][valid] - target[valid]).abs().mean()
     return total / len(disp)
+
+
+def pose_teacher_loss(out_left: Mapping, batch: Mapping) -> Tensor:
+    """Mean over the samples with a teacher of the distance (m) between the predicted translation
+    (``out_left["pose"][:, 3:]``) and ``batch["teacher_pose"][:, 3:]`` (B, 6; NaN = no teacher): the
+    classical stereo solver's motion of the sample's window in the network's terms
+    (:class:`learned.stereo_dataset.StereoEventWindowDataset` with ``teacher_files``), label-free like
+    :func:`disparity_teacher_loss`. Only the translation: the rotation of the solver is no better than
+    what the network learns by itself (measured: ARRE 0.022 against 0.0014-0.0024 rad on the held-out
+    half-scale drive). Zero (with a gradient of zero) when no sample has a teacher."""
+    if "teacher_pose" not in batch:
+        raise KeyError("pose_teacher_loss: batch has no 'teacher_pose' (use StereoEventWindowDataset(teacher_files="
+                       "...) with stereo-egomotion result files, which hold the motion)")
+    pose = out_left["pose"]
+    teacher = torch.as_tensor(batch["teacher_pose"]).to(pose.device, pose.dtype)
+    if teacher.shape != pose.shape:
+        raise ValueError(f"teacher_pose has shape {tuple(teacher.shape)}, expected {tuple(pose.shape)}")
+    valid = torch.isfinite(teacher).all(dim=1)
+    if not bool(valid.any()):
+        return pose.sum() * 0.0
+    diff = pose[valid, 3:] - teacher[valid, 3:]
+    return ((diff * diff).sum(dim=1) + 1e-12).sqrt().mean()  # the epsilon: a finite gradient at zero
 
 
 def _outside_px(xw: Tensor, yw: Tensor, size: tuple[int, int], margin: float = 0.0) -> Tensor:

@@ -22,7 +22,12 @@ stereo-egomotion --window-events N --calib C`` per data file, no ground truth): 
 holds ``teacher_disparity`` (1, h, w) float32, the classical stereo solver's metric inverse depth of
 the sample's window (``inverse_depth``, 1/m) as left-camera disparity ``fx b rho`` in px over the crop,
 NaN where the solver gave none (a window it flagged, or no finite depth). Used by
-:func:`learned.egodepth_loss.disparity_teacher_loss`.
+:func:`learned.egodepth_loss.disparity_teacher_loss`. Where the teacher file also holds the solver's
+metric motion (``angular_velocity_rad_per_s``, ``linear_velocity`` [m/s], as every stereo solve writes),
+the sample holds ``teacher_pose`` (6,) float32 too: that motion over the sample's span ``t1 - t0`` in the
+network's terms (:func:`learned.egodepth_geometry.relative_motion_to_pose` of ``exp(w (t1 - t0))`` and
+``v (t1 - t0)``), NaN for a window the solver flagged. Used by
+:func:`learned.egodepth_loss.pose_teacher_loss`.
 
 Checks (errors name the file and the key): the right camera absent (group ``davis/right``) or without
 events; the two cameras' event streams covering different times (first or last event more than
@@ -38,6 +43,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from scipy.spatial.transform import Rotation
 from torch.utils.data import Dataset
 
 from cmax.camera import PinholeCamera
@@ -45,7 +51,7 @@ from cmax.mvsec import MvsecData, MvsecFormatError
 from cmax.result_file import ResultFileError, read_result, read_window_array
 
 from .dataset import EventWindowDataset, _check_teacher, collate_event_windows
-from .egodepth_geometry import crop_intrinsics
+from .egodepth_geometry import crop_intrinsics, relative_motion_to_pose
 from .volume import event_volume
 
 __all__ = ["StereoEventWindowDataset", "check_stereo_file", "collate_stereo_windows"]
@@ -92,9 +98,10 @@ def check_stereo_file(left_path: str | os.PathLike, right_path: str | os.PathLik
         right.close()
 
 
-def _check_teacher_depth(tpath: Path, data_path: Path, num_events: int) -> np.ndarray:
+def _check_teacher_depth(tpath: Path, data_path: Path, num_events: int) -> tuple[np.ndarray, np.ndarray | None]:
     """A depth teacher must hold the stereo solver's metric ``inverse_depth`` (ValueError naming the key);
-    returns which of its windows are ``ok`` (the others give no teacher)."""
+    returns which of its windows are ``ok`` (the others give no teacher) and, where the file holds the
+    motion, the (K, 6) angular [rad/s] and linear [m/s] velocities of its windows (else None)."""
     try:
         r = read_result(tpath, load_flow=False)
     except ResultFileError as exc:
@@ -106,7 +113,11 @@ def _check_teacher_depth(tpath: Path, data_path: Path, num_events: int) -> np.nd
         raise ValueError(f"StereoEventWindowDataset: teacher file {tpath}: missing key 'inverse_depth'{found}; "
                          f"a depth teacher is `cmax solve {data_path} --method stereo-egomotion --calib CALIB "
                          f"--window-events {num_events}`")
-    return np.asarray(r.ok, dtype=bool)
+    motion = None
+    if "angular_velocity_rad_per_s" in extras and "linear_velocity" in extras:
+        motion = np.hstack([np.asarray(extras["angular_velocity_rad_per_s"], np.float64).reshape(-1, 3),
+                            np.asarray(extras["linear_velocity"], np.float64).reshape(-1, 3)])
+    return np.asarray(r.ok, dtype=bool), motion
 
 
 class StereoEventWindowDataset(Dataset):
@@ -156,6 +167,7 @@ class StereoEventWindowDataset(Dataset):
         self.files, self.right_files = files, right
         self.teacher_files = None
         self._teacher_ok: list[np.ndarray] = []
+        self._teacher_motion: list[np.ndarray | None] = []
         if teacher_files is not None:
             self.teacher_files = [Path(t) for t in teacher_files]
             if len(self.teacher_files) != len(files):
@@ -166,7 +178,9 @@ class StereoEventWindowDataset(Dataset):
                                                 strict=True):
                 _check_teacher(tpath, path, num_events, int(count), size, "StereoEventWindowDataset",
                                " --method stereo-egomotion --calib CALIB")
-                self._teacher_ok.append(_check_teacher_depth(tpath, path, num_events))
+                ok, motion = _check_teacher_depth(tpath, path, num_events)
+                self._teacher_ok.append(ok)
+                self._teacher_motion.append(motion)
         self.left_camera, self.right_camera = left_camera, right_camera
         self.rectify = None if rectify is None else dict(rectify)
         self._readers: dict[tuple[str, int], MvsecData] = {}
@@ -248,6 +262,14 @@ class StereoEventWindowDataset(Dataset):
                 good = np.isfinite(rho) & (rho >= 0) & bool(self._teacher_ok[f][k])
                 disp = np.where(good, np.float32(lc.fx * rc.baseline_m) * rho, np.float32(np.nan))
             extra["teacher_disparity"] = torch.from_numpy(np.ascontiguousarray(disp[None], dtype=np.float32))
+            motion = self._teacher_motion[f]
+            if motion is not None:
+                pose = np.full(6, np.nan)
+                if self._teacher_ok[f][k] and np.all(np.isfinite(motion[k])):
+                    span = t1 - t0
+                    rot = Rotation.from_rotvec(motion[k, :3] * span).as_matrix()
+                    pose = relative_motion_to_pose(rot[None], motion[k, 3:][None] * span)[0]
+                extra["teacher_pose"] = torch.from_numpy(pose.astype(np.float32))
         return {
             **extra,
             "left": self._camera_sample("left", ev, t0, t1, origin, f, start),
@@ -267,13 +289,15 @@ class StereoEventWindowDataset(Dataset):
 def collate_stereo_windows(samples: Sequence[dict]) -> dict:
     """Batch of :class:`StereoEventWindowDataset` samples: ``left`` / ``right`` collated by
     :func:`learned.dataset.collate_event_windows`; ``intrinsics_left`` / ``_right`` (B, 4),
-    ``baseline_m``, ``cx_offset_px`` (B,) float64; ``teacher_disparity`` (B, 1, h, w) where every sample
-    has one."""
+    ``baseline_m``, ``cx_offset_px`` (B,) float64; ``teacher_disparity`` (B, 1, h, w) and ``teacher_pose``
+    (B, 6) where every sample has one."""
     if len(samples) == 0:
         raise ValueError("collate_stereo_windows needs at least one sample")
     extra = {}
     if all("teacher_disparity" in s for s in samples):
         extra["teacher_disparity"] = torch.stack([s["teacher_disparity"] for s in samples])
+    if all("teacher_pose" in s for s in samples):
+        extra["teacher_pose"] = torch.stack([s["teacher_pose"] for s in samples])
     return {
         **extra,
         "left": collate_event_windows([s["left"] for s in samples]),

@@ -116,9 +116,10 @@ CHECKPOINT_FORMAT = "cmax-flownet-checkpoint-v1"
 CHECKPOINT_NAME = "checkpoint.pt"
 METRICS_NAME = "metrics.csv"
 
-# Config fields that may change between a run and its resumption (they do not change the loss curve).
+# Config fields that may change between a run and its resumption (they do not change the loss curve;
+# init_checkpoint only starts a fresh run: a resumed one loads its own checkpoint).
 _RESUMABLE_CHANGES = ("steps", "checkpoint_every", "num_workers", "device", "threads", "val_data", "val_gt", "val_dt",
-                      "val_num_events", "val_region")
+                      "val_num_events", "val_region", "init_checkpoint")
 VALIDATION_NAME = "validation.csv"
 
 

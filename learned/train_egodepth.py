@@ -53,6 +53,17 @@ landscape; numbers in the closing notes of the learned-egodepth issue):
   (1.60 / 1.47 kept), but the depth 7.5 / 7.2 m off at 10 m; a leaky-ReLU pose head (slope 0.1, margin
   0): 64 deg;
   ``translation_scale = 0.5``: 53 deg and 6.4 m at 10 m. None replaced the kept checkpoint.
+* a translation teacher (2026-12-13, 22:00-22:40 UTC; ``pose_teacher_weight``,
+  :func:`learned.egodepth_loss.pose_teacher_loss`): the classical stereo solver's motion of the same
+  windows, usable since its direction search (per-window ARPE 18-22 deg on s20-s22, its mean direction
+  3-9 deg off). From scratch with both teachers (weight 10): ARPE 11.1 deg with ``outside_margin_px = 4``
+  and 12.8 without, but depth at 10 m 2.9 / 4.5 m (1.5 kept): with the translation at its true size the
+  temporal term's gradient reaches the depth. As a second stage on the kept network (its encoder and
+  decoder fixed, a fresh pose head: ``init_checkpoint``, ``reset_pose_head``, ``train_only_pose``; lr 1e-3,
+  600 steps, about 5 min): ARPE 6.9 deg on s23 and 6.5 on s24, flow AEE 0.84 / 0.70 px, depth unchanged,
+  ARRE 0.0038 / 0.0041 rad (0.0024 / 0.0029 before), median speed 5.2 m/s against 8.0. That is the kept
+  checkpoint now (``learned/checkpoints/egodepth_quarter_sim_pose.toml``). The same pose stage without
+  a teacher (``outside_margin_px = 4``, 300 steps): 74.6 deg.
 
 Checkpoints: format :data:`CHECKPOINT_FORMAT` (``"cmax-egodepth-checkpoint-v1"``), with the training
 cameras (``cameras``: left and right ``fx, fy, cx, cy, baseline_m``) so that prediction can turn
@@ -80,7 +91,7 @@ import torch
 
 from cmax.camera import PinholeCamera
 
-from .egodepth_loss import STEREO_RESOLUTIONS, disparity_teacher_loss, egodepth_loss
+from .egodepth_loss import STEREO_RESOLUTIONS, disparity_teacher_loss, egodepth_loss, pose_teacher_loss
 from .egodepth_network import EgoDepthNet
 from .network import WIDTHS
 from .stereo_dataset import StereoEventWindowDataset, collate_stereo_windows
@@ -125,7 +136,12 @@ class EgoDepthConfig(TrainConfig):
     network. ``teacher_files``, ``teacher_weight``, ``teacher_steps``: the depth teacher (one
     ``cmax solve DATA --method stereo-egomotion --window-events num_events`` result per data file; its
     weight falls linearly to 0 at ``teacher_steps``, as the flow network's teacher term):
-    :func:`learned.egodepth_loss.disparity_teacher_loss`, logged as ``teacher``. The flow-only fields must
+    :func:`learned.egodepth_loss.disparity_teacher_loss`, logged as ``teacher``. ``pose_teacher_weight``
+    (default 0: off): the same files' motion as a translation teacher, on the same schedule
+    (:func:`learned.egodepth_loss.pose_teacher_loss`, logged as ``pose_teacher``). ``init_checkpoint``: a
+    fresh run starts from that egodepth checkpoint's weights (same architecture; full or exported);
+    ``reset_pose_head``: the pose head seeded afresh; ``train_only_pose``: every weight outside the pose
+    head stays fixed (a pose stage after a depth stage). The flow-only fields must
     keep their defaults (``camera = "left"``, ``max_flow_px_per_bin`` unset, no validation files, no
     ``random_flip`` or ``canvas_margin_px``).
     """
@@ -145,6 +161,10 @@ class EgoDepthConfig(TrainConfig):
     stereo_resolution: str = "input"
     lambda_outside: float = 0.0
     outside_margin_px: float = 0.0
+    pose_teacher_weight: float = 0.0
+    init_checkpoint: str | None = None
+    reset_pose_head: bool = False
+    train_only_pose: bool = False
     rectify: bool = False
     max_time_offset_s: float = 0.1
 
@@ -156,16 +176,19 @@ class EgoDepthConfig(TrainConfig):
 
         for name in ("lambda_stereo", "lambda_consistency", "lambda_outside", "census_beta", "charbonnier_eps",
                      "rotation_scale", "translation_scale", "max_time_offset_s", "stereo_tau_ref",
-                     "init_disparity_fraction", "dither_px", "outside_margin_px"):
+                     "init_disparity_fraction", "dither_px", "outside_margin_px", "pose_teacher_weight"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 bad(name, "must be a finite number")
-        for name in ("lambda_stereo", "lambda_consistency", "dither_px", "lambda_outside", "outside_margin_px"):
+        for name in ("lambda_stereo", "lambda_consistency", "dither_px", "lambda_outside", "outside_margin_px",
+                     "pose_teacher_weight"):
             if getattr(self, name) < 0:
                 bad(name, "must be >= 0")
         for name in ("census_beta", "charbonnier_eps", "rotation_scale", "translation_scale", "max_time_offset_s"):
             if not getattr(self, name) > 0:
                 bad(name, "must be > 0")
+        if self.pose_teacher_weight > 0 and self.teacher_steps < 1:
+            bad("pose_teacher_weight", "> 0 needs teacher_steps >= 1 (the steps over which its weight falls to 0)")
         if not 0 < self.init_disparity_fraction < 1:
             bad("init_disparity_fraction", "must be in (0, 1)")
         w = self.census_window
@@ -188,6 +211,11 @@ class EgoDepthConfig(TrainConfig):
             bad("stereo_resolution", f"must be one of {STEREO_RESOLUTIONS}")
         if not isinstance(self.rectify, bool):
             bad("rectify", "must be true or false")
+        for name in ("reset_pose_head", "train_only_pose"):
+            if not isinstance(getattr(self, name), bool):
+                bad(name, "must be true or false")
+        if self.init_checkpoint is not None and not isinstance(self.init_checkpoint, str):
+            bad("init_checkpoint", "must be a path (string)")
 
     def architecture(self) -> dict:
         return {"model": "egodepth", "num_bins": self.num_bins, "base_channels": WIDTHS[self.width],
@@ -292,9 +320,11 @@ def train_egodepth(config: EgoDepthConfig, data_files: str | os.PathLike | Seque
     if config.calib is None:
         raise ValueError("EgoDepthConfig.calib: the stereo calibration (camchain .yaml or its folder) is required "
                          "(cmax train --model egodepth --calib DIR)")
-    if config.teacher_weight > 0 and not config.teacher_files:
-        raise ValueError("EgoDepthConfig.teacher_weight > 0 needs teacher_files: one result file of `cmax solve DATA "
-                         "--method stereo-egomotion --window-events num_events` per data file (cmax train --teacher)")
+    teachers = config.teacher_weight > 0 or config.pose_teacher_weight > 0
+    if teachers and not config.teacher_files:
+        raise ValueError("EgoDepthConfig.teacher_weight > 0 needs teacher_files (as does pose_teacher_weight > 0): "
+                         "one result file of `cmax solve DATA --method stereo-egomotion --window-events num_events` "
+                         "per data file (cmax train --teacher)")
     run_dir = Path(run_dir)
     arch = config.architecture()
     ckpt = check_resume(run_dir, resume, arch, config, CHECKPOINT_FORMAT)
@@ -305,8 +335,10 @@ def train_egodepth(config: EgoDepthConfig, data_files: str | os.PathLike | Seque
                                        crop=config.crop, num_bins=config.num_bins, seed=config.seed,
                                        random_crop=config.random_crop, random_start=config.random_start,
                                        rectify=rectify, max_time_offset_s=config.max_time_offset_s,
-                                       teacher_files=config.teacher_files if config.teacher_weight > 0 else None)
-    model = build_egodepth_model(arch, seed=config.seed).to(device)
+                                       teacher_files=config.teacher_files if teachers else None)
+    model = build_egodepth_model(arch, seed=config.seed)
+    _initialise(model, config, arch, fresh=ckpt is None)
+    model = model.to(device)
     counter = {"step": 0 if ckpt is None else int(ckpt["step"])}  # the optimiser step a batch is for
 
     def step_terms(batch: dict) -> dict:
@@ -322,6 +354,24 @@ def train_egodepth(config: EgoDepthConfig, data_files: str | os.PathLike | Seque
     cameras = {"left": _camera_dict(left_cam), "right": _camera_dict(right_cam), "calib": str(camchain.resolve())}
     return run_training(config, run_dir, ckpt, model, dataset, collate_stereo_windows, step_terms, CHECKPOINT_FORMAT,
                         arch, progress=progress, extra_state={"cameras": cameras})
+
+
+def _initialise(model: EgoDepthNet, config: EgoDepthConfig, arch: dict, fresh: bool) -> None:
+    """For a fresh run, ``init_checkpoint``'s weights (an egodepth checkpoint of the same architecture, full
+    or exported), then, with ``reset_pose_head``, the pose head seeded afresh (as a new network of
+    ``config.seed``); on resume the run's own checkpoint holds every weight. With ``train_only_pose``
+    every weight outside the pose head is frozen (on resume too)."""
+    if fresh and config.init_checkpoint is not None:
+        init = load_egodepth_checkpoint(config.init_checkpoint)
+        if init["arch"] != arch:
+            raise CheckpointError(f"{config.init_checkpoint}: init_checkpoint is of another architecture "
+                                  f"{init['arch']}, the config gives {arch}")
+        model.load_state_dict(egodepth_model_from_checkpoint(init, config.init_checkpoint).state_dict())
+    if fresh and config.reset_pose_head:
+        model.pose.load_state_dict(build_egodepth_model(arch, seed=config.seed).pose.state_dict())
+    if config.train_only_pose:
+        for name, p in model.named_parameters():
+            p.requires_grad_(name.startswith("pose."))
 
 
 def _loss_fn(out_left, out_right, batch, config: EgoDepthConfig, step: int = 0) -> dict:
@@ -341,4 +391,11 @@ def _loss_fn(out_left, out_right, batch, config: EgoDepthConfig, step: int = 0) 
         terms["teacher_weight"] = torch.tensor(w)
         if w > 0:
             terms["loss"] = terms["loss"] + w * lt
+    if config.pose_teacher_weight > 0:  # the same schedule as the depth teacher's
+        w = float(config.pose_teacher_weight) * max(0.0, 1.0 - step / config.teacher_steps)
+        lp = pose_teacher_loss(out_left, batch)
+        terms["pose_teacher"] = lp.detach()
+        terms["pose_teacher_weight"] = torch.tensor(w)
+        if w > 0:
+            terms["loss"] = terms["loss"] + w * lp
     return terms

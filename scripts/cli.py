@@ -483,6 +483,9 @@ def _add_train(p: argparse.ArgumentParser) -> None:
                         "validation.csv; overrides the config's val_data / val_gt")
     p.add_argument("--export", default=None, metavar="FILE",
                    help="also write a weights-only copy of the final checkpoint to FILE (for predict / the demo)")
+    p.add_argument("--init", default=None, metavar="CHECKPOINT",
+                   help="--model egodepth: start a fresh run from this egodepth checkpoint's weights (overrides the "
+                        "config's init_checkpoint; with reset_pose_head / train_only_pose in the config: a pose stage)")
     p.add_argument("--threads", type=int, default=None, metavar="T",
                    help="torch threads (overrides the config's threads; default: torch's, one per core). Give "
                         "concurrent runs their share: two at the default on 2 cores ran 13-22x slower")
@@ -497,8 +500,8 @@ def _run_train(args) -> int:
 
     if args.steps is not None and args.steps < 1:
         raise CliError(f"--steps must be >= 1, got {args.steps}")
-    if args.model == "flow" and args.calib is not None:
-        raise CliError("--calib applies to --model egodepth")
+    if args.model == "flow" and (args.calib is not None or args.init is not None):
+        raise CliError(("--calib" if args.calib is not None else "--init") + " applies to --model egodepth")
     try:
         if args.model == "egodepth":
             from learned.train_egodepth import EgoDepthConfig, train_egodepth
@@ -521,6 +524,8 @@ def _run_train(args) -> int:
             config = dataclasses.replace(config, val_data=str(args.val[0]), val_gt=str(args.val[1]))
         if args.threads is not None:
             config = dataclasses.replace(config, threads=int(args.threads))
+        if args.init is not None:
+            config = dataclasses.replace(config, init_checkpoint=str(args.init))
         if args.teacher is not None:
             if len(args.teacher) != len(args.data):
                 raise CliError(f"--teacher needs one file per --data file ({len(args.data)}), got {len(args.teacher)}")

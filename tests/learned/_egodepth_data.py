@@ -17,8 +17,9 @@ def depth_teacher_file(paths: dict, folder, num_events: int, seed: int = 0, flag
     """``(teacher file, the monocular file it was made from, inverse depth (K, H, W))``: ``cmax solve DATA
     --method stereo-egomotion --window-events num_events`` of the small sequence (which barely moves: every
     window is flagged and the file holds the monocular depth), rewritten with a known metric
-    ``inverse_depth`` (uniform 0.02-0.5 1/m, NaN at one pixel of window 0) and windows ``flagged`` set to
-    ``no_motion``, the others ``ok``."""
+    ``inverse_depth`` (uniform 0.02-0.5 1/m, NaN at one pixel of window 0), a known seeded motion
+    (``angular_velocity_rad_per_s`` normal, 0.3 rad/s; ``linear_velocity`` normal, 3 m/s) and windows
+    ``flagged`` set to ``no_motion``, the others ``ok``."""
     import dataclasses
     from pathlib import Path
 
@@ -35,7 +36,11 @@ def depth_teacher_file(paths: dict, folder, num_events: int, seed: int = 0, flag
     k = len(r)
     rho = np.random.default_rng(seed).uniform(0.02, 0.5, (k, *r.sensor_size)).astype(np.float32)
     rho[0, 10, 20] = np.nan
+    rng = np.random.default_rng(seed + 1)
+    motion = {"angular_velocity_rad_per_s": rng.normal(scale=0.3, size=(k, 3)),
+              "linear_velocity": rng.normal(scale=3.0, size=(k, 3))}
     status = tuple("no_motion" if i in flagged else "ok" for i in range(k))
-    extras = {key: v for key, v in r.extras.items() if key != "relative_inverse_depth"} | {"inverse_depth": rho}
+    extras = ({key: v for key, v in r.extras.items() if key != "relative_inverse_depth"}
+              | {"inverse_depth": rho} | motion)
     teacher = write_result(folder / "teacher.h5", dataclasses.replace(r, status=status, extras=extras))
     return teacher, solved, rho

@@ -175,3 +175,27 @@ def test_depth_teacher_follows_the_crop_and_skips_flagged_windows(seq, tmp_path)
         _dataset(seq, teacher_files=[teacher, teacher])
     with pytest.raises(ValueError, match="num_events=900"):
         _dataset(seq, num_events=900, teacher_files=[teacher])
+
+
+def test_pose_teacher_is_the_solvers_motion_over_the_sample_span(seq, tmp_path):
+    from cmax.result_file import read_result
+    from learned.egodepth_geometry import pose_to_relative_motion, rotation_matrix_to_rotvec
+
+    paths, _, _ = seq
+    teacher, _, _ = depth_teacher_file(paths, tmp_path, 800)
+    r = read_result(teacher, load_flow=False)
+    w, v = r.extras["angular_velocity_rad_per_s"], r.extras["linear_velocity"]
+    ds = _dataset(seq, random_crop=True, random_start=True, teacher_files=[teacher])
+    for i in range(len(ds)):
+        s = ds[i]
+        got = s["teacher_pose"].numpy()
+        assert got.shape == (6,) and got.dtype == np.float32
+        if i == 1:  # flagged by the solver: no teacher
+            assert np.isnan(got).all()
+            continue
+        span = s["left"]["t1_s"] - s["left"]["t0_s"]
+        r_rel, t_rel = pose_to_relative_motion(got[None].astype(np.float64))
+        np.testing.assert_allclose(rotation_matrix_to_rotvec(r_rel)[0] / span, w[i], rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(t_rel[0] / span, v[i], rtol=1e-4, atol=1e-5)
+    assert collate_stereo_windows([ds[0], ds[2]])["teacher_pose"].shape == (2, 6)
+    assert "teacher_pose" not in collate_stereo_windows([_dataset(seq)[0]])

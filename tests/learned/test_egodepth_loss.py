@@ -280,3 +280,34 @@ def test_disparity_teacher_term_against_a_naive_loop_and_its_gradient():
         disparity_teacher_loss(ol, _batch(5))
     with pytest.raises(ValueError, match="teacher_disparity has shape"):
         disparity_teacher_loss(ol, {**b, "teacher_disparity": teacher[:, :, :4]})
+
+
+def test_pose_teacher_term_against_numpy_and_its_gradient():
+    from learned.egodepth_loss import pose_teacher_loss
+
+    rng = np.random.default_rng(6)
+    ol, b = _outputs(rng), _batch(6)
+    teacher = torch.tensor(rng.normal(scale=0.3, size=(2, 6)))
+    b3 = {**b, "teacher_pose": teacher}
+    want = np.linalg.norm(ol["pose"].detach().numpy()[:, 3:] - teacher.numpy()[:, 3:], axis=1).mean()
+    assert pose_teacher_loss(ol, b3).item() == pytest.approx(want, rel=1e-9)
+    # a sample without a teacher (NaN) is left out; the rotation plays no part
+    half = teacher.clone()
+    half[1] = float("nan")
+    want1 = np.linalg.norm(ol["pose"].detach().numpy()[0, 3:] - teacher.numpy()[0, 3:])
+    assert pose_teacher_loss(ol, {**b, "teacher_pose": half}).item() == pytest.approx(want1, rel=1e-9)
+    moved = {**ol, "pose": ol["pose"].detach() + torch.tensor([1.0, -2.0, 0.5, 0, 0, 0], dtype=torch.float64)}
+    assert pose_teacher_loss(moved, b3).item() == pytest.approx(want, rel=1e-9)
+    pose = ol["pose"].detach().clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda p: pose_teacher_loss({"pose": p}, b3), (pose,), eps=1e-6, atol=1e-6)
+    # the teacher's own translation gives (about) zero, with a finite gradient; no teacher gives zero
+    exact = teacher.clone().requires_grad_(True)
+    at = pose_teacher_loss({"pose": exact}, b3)
+    at.backward()
+    assert at.item() < 1e-5 and torch.isfinite(exact.grad).all()
+    nothing = {**b, "teacher_pose": torch.full_like(teacher, float("nan"))}
+    assert pose_teacher_loss(ol, nothing).item() == 0.0
+    with pytest.raises(KeyError, match="teacher_pose"):
+        pose_teacher_loss(ol, b)
+    with pytest.raises(ValueError, match="teacher_pose has shape"):
+        pose_teacher_loss(ol, {**b, "teacher_pose": teacher[:, :3]})

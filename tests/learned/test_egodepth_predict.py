@@ -97,3 +97,11 @@ def test_cli_train_and_predict_egodepth(trained, tmp_path, capsys):
                  "--config", str(cfg), "--no-progress"]) == 2
     assert "calib" in capsys.readouterr().err
     assert main(["train", "--data", str(seq["data"]), "--out", str(tmp_path / "r3"), "--calib", "x"]) == 2
+    assert "--calib applies to --model egodepth" in capsys.readouterr().err
+    # a second stage from the run's checkpoint (--init); refused for the flow network
+    assert main(["train", "--model", "egodepth", "--data", str(seq["data"]), "--out", str(tmp_path / "r4"),
+                 "--config", str(cfg), "--calib", str(seq["calib_dir"]), "--init", str(run / "checkpoint.pt"),
+                 "--no-progress"]) == 0
+    assert json.loads((tmp_path / "r4" / "config.json").read_text())["init_checkpoint"] == str(run / "checkpoint.pt")
+    assert main(["train", "--data", str(seq["data"]), "--out", str(tmp_path / "r5"), "--init", "x"]) == 2
+    assert "--init applies to --model egodepth" in capsys.readouterr().err

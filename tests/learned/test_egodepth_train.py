@@ -12,7 +12,13 @@ import torch
 from learned.predict import predict
 from learned.predict_egodepth import predict_egodepth
 from learned.train import KNOWN_FORMATS, CheckpointError, TrainConfig, load_checkpoint, train
-from learned.train_egodepth import CHECKPOINT_FORMAT, EgoDepthConfig, load_egodepth_checkpoint, train_egodepth
+from learned.train_egodepth import (
+    CHECKPOINT_FORMAT,
+    EgoDepthConfig,
+    build_egodepth_model,
+    load_egodepth_checkpoint,
+    train_egodepth,
+)
 from tests.learned._egodepth_data import CROP, depth_teacher_file, small_stereo_sequence
 
 # 5177 left events: 6 samples of 800, 3 batches of 2 per epoch: 4 steps cross an epoch boundary
@@ -113,6 +119,10 @@ def test_config_checks(seq, tmp_path):
         EgoDepthConfig(stereo_resolution="coarse")
     with pytest.raises(ValueError, match="EgoDepthConfig.outside_margin_px"):
         EgoDepthConfig(outside_margin_px=-1.0)
+    with pytest.raises(ValueError, match="EgoDepthConfig.pose_teacher_weight"):
+        EgoDepthConfig(pose_teacher_weight=-1.0)
+    with pytest.raises(ValueError, match="pose_teacher_weight.*teacher_steps"):
+        EgoDepthConfig(pose_teacher_weight=1.0)
     with pytest.raises(TypeError, match="train_egodepth"):
         train(EgoDepthConfig(**BASE, calib=str(seq["calib_dir"])), seq["data"], tmp_path / "f", progress=False)
     path = tmp_path / "cfg.toml"
@@ -141,6 +151,56 @@ def test_depth_teacher_term_is_logged_and_weighted_while_it_lasts(seq, cfg, tmp_
                        progress=False)
 
 
+def test_pose_teacher_term_is_logged_and_weighted_while_it_lasts(seq, cfg, tmp_path):
+    teacher, _, _ = depth_teacher_file(seq, tmp_path, BASE["num_events"])
+    c = dataclasses.replace(cfg, steps=3, teacher_files=(str(teacher),), pose_teacher_weight=3.0, teacher_steps=3)
+    train_egodepth(c, seq["data"], tmp_path / "run", progress=False)
+    rows = _rows(tmp_path / "run" / "metrics.csv")
+    col = {name: i for i, name in enumerate(rows[0])}
+    assert "teacher" not in col  # the depth teacher is off (teacher_weight 0)
+    weights = [float(r[col["pose_teacher_weight"]]) for r in rows[1:]]
+    assert weights == pytest.approx([3.0, 2.0, 1.0])
+    for r, w in zip(rows[1:], weights, strict=True):
+        base = sum(lam * float(r[col[t]]) for t, lam in (("temporal", 1.0), ("stereo", 1.0), ("consistency", 0.1),
+                                                        ("smoothness", 0.2)))
+        assert float(r[col["pose_teacher"]]) > 0
+        assert float(r[col["loss"]]) == pytest.approx(base + w * float(r[col["pose_teacher"]]), rel=1e-5)
+    with pytest.raises(ValueError, match="needs teacher_files"):
+        train_egodepth(dataclasses.replace(cfg, pose_teacher_weight=1.0, teacher_steps=5), seq["data"],
+                       tmp_path / "x", progress=False)
+
+
+def test_a_pose_stage_from_a_checkpoint_trains_the_pose_head_only(straight, seq, cfg, tmp_path):
+    _, run = straight
+    init = load_egodepth_checkpoint(run / "checkpoint.pt")["model"]
+    stage = dataclasses.replace(cfg, steps=2, init_checkpoint=str(run / "checkpoint.pt"), reset_pose_head=True,
+                                train_only_pose=True, seed=5)
+    train_egodepth(stage, seq["data"], tmp_path / "a", progress=False)
+    after = load_egodepth_checkpoint(tmp_path / "a" / "checkpoint.pt")["model"]
+    fresh_pose = {k: v for k, v in build_egodepth_model(cfg.architecture(), seed=5).state_dict().items()
+                  if k.startswith("pose.")}
+    for k, v in after.items():
+        if k.startswith("pose."):  # re-seeded, then trained
+            assert not torch.equal(v, init[k]) and not torch.equal(v, fresh_pose[k])
+        else:  # frozen at the init checkpoint's weights
+            assert torch.equal(v, init[k]), k
+    # resumed, the frozen weights stay frozen, and the run equals an uninterrupted one
+    train_egodepth(dataclasses.replace(stage, steps=1), seq["data"], tmp_path / "b", progress=False)
+    train_egodepth(stage, seq["data"], tmp_path / "b", resume=True, progress=False)
+    resumed = load_egodepth_checkpoint(tmp_path / "b" / "checkpoint.pt")["model"]
+    assert all(torch.equal(resumed[k], after[k]) for k in after)
+    # the whole network from the checkpoint (no reset, nothing frozen): every weight moves on from it
+    train_egodepth(dataclasses.replace(cfg, steps=1, init_checkpoint=str(run / "checkpoint.pt")), seq["data"],
+                   tmp_path / "c", progress=False)
+    whole = load_egodepth_checkpoint(tmp_path / "c" / "checkpoint.pt")["model"]
+    assert not torch.equal(whole["encoder.0.weight"], init["encoder.0.weight"])
+    other = dataclasses.replace(cfg, steps=1, width="half", init_checkpoint=str(run / "checkpoint.pt"))
+    with pytest.raises(CheckpointError, match="init_checkpoint is of another architecture"):
+        train_egodepth(other, seq["data"], tmp_path / "d", progress=False)
+    with pytest.raises(ValueError, match="EgoDepthConfig.train_only_pose"):
+        EgoDepthConfig(train_only_pose=1)
+
+
 def test_dataloader_workers_give_the_same_run(straight, seq, cfg, tmp_path):
     summary, _ = straight
     s = train_egodepth(dataclasses.replace(cfg, num_workers=2, steps=2), seq["data"], tmp_path, progress=False)
@@ -155,10 +215,13 @@ def test_kept_checkpoint_matches_its_recipe():
 
     folder = Path(learned.__file__).resolve().parent / "checkpoints"
     ckpt = load_egodepth_checkpoint(folder / "egodepth_quarter_sim.pt")
-    recipe = EgoDepthConfig.from_toml(folder / "egodepth_quarter_sim.toml")
-    assert ckpt["arch"] == recipe.architecture() and ckpt["step"] == recipe.steps
+    # two stages: depth (egodepth_quarter_sim.toml), then the pose head from it (..._pose.toml)
+    depth_stage = EgoDepthConfig.from_toml(folder / "egodepth_quarter_sim.toml")
+    recipe = EgoDepthConfig.from_toml(folder / "egodepth_quarter_sim_pose.toml")
+    assert recipe.train_only_pose and recipe.reset_pose_head and not depth_stage.train_only_pose
+    assert ckpt["arch"] == recipe.architecture() == depth_stage.architecture() and ckpt["step"] == recipe.steps
     # paths aside; a field added after the checkpoint was trained must hold its default in the recipe
-    skip = ("teacher_files", "calib")
+    skip = ("teacher_files", "calib", "init_checkpoint", "threads")  # paths, and what leaves the run unchanged
     saved = {k: v for k, v in ckpt["config"].items() if k not in skip}
     now = {k: v for k, v in recipe.to_dict().items() if k not in skip}
     defaults = EgoDepthConfig().to_dict()
