@@ -262,9 +262,10 @@ def pose_teacher_loss(out_left: Mapping, batch: Mapping) -> Tensor:
     (``out_left["pose"][:, 3:]``) and ``batch["teacher_pose"][:, 3:]`` (B, 6; NaN = no teacher): the
     classical stereo solver's motion of the sample's window in the network's terms
     (:class:`learned.stereo_dataset.StereoEventWindowDataset` with ``teacher_files``), label-free like
-    :func:`disparity_teacher_loss`. Only the translation: the rotation of the solver is no better than
-    what the network learns by itself (measured: ARRE 0.022 against 0.0014-0.0024 rad on the held-out
-    half-scale drive). Zero (with a gradient of zero) when no sample has a teacher."""
+    :func:`disparity_teacher_loss`. Only the translation: the solver's rotation is worse than what the
+    network learns by itself (measured on the held-out half-scale drive: ARRE 0.0067 rad with the
+    solver's direction search, 0.022 before it, against the network's 0.0014-0.0038). Zero (with a
+    gradient of zero) when no sample has a teacher."""
     if "teacher_pose" not in batch:
         raise KeyError("pose_teacher_loss: batch has no 'teacher_pose' (use StereoEventWindowDataset(teacher_files="
                        "...) with stereo-egomotion result files, which hold the motion)")
