@@ -62,7 +62,8 @@ landscape; numbers in the closing notes of the learned-egodepth issue):
   decoder fixed, a fresh pose head: ``init_checkpoint``, ``reset_pose_head``, ``train_only_pose``; lr 1e-3,
   600 steps, about 5 min): ARPE 6.9 deg on s23 and 6.5 on s24, flow AEE 0.84 / 0.70 px, depth unchanged,
   ARRE 0.0038 / 0.0041 rad (0.0024 / 0.0029 before), median speed 5.2 m/s against 8.0. That is the kept
-  checkpoint now (``learned/checkpoints/egodepth_quarter_sim_pose.toml``). The same pose stage without
+  checkpoint now (``learned/checkpoints/egodepth_quarter_sim_pose.toml``); seed 1 of the same stage: 17.1
+  deg on both drives, at a median speed of 1.2 m/s (seed-sensitive). The same pose stage without
   a teacher (``outside_margin_px = 4``, 300 steps): 74.6 deg; with the teacher and ``outside_margin_px =
   4``: 15.4 deg at a median speed of 23 m/s (flow AEE 5.9 px): at margin 0 the ``outside`` term holds the
   speed down (5.2 m/s), at 4 nothing does.
