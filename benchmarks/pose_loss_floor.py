@@ -26,13 +26,12 @@ import argparse
 
 import numpy as np
 
-from cmax.camera import PinholeCamera
 from cmax.mvsec import MvsecData
 from cmax.stereo import StereoEgomotionSolver
-from eval.calibration import find_camchain, read_camchain
 from eval.metrics import arpe_deg, pose_at, relative_pose
 from eval.mvsec_gt import MvsecGT
 from learned.egodepth_geometry import rotation_matrix_to_rotvec
+from learned.train_egodepth import load_stereo_cameras
 
 __all__ = ["main", "pose_loss_floor"]
 
@@ -42,8 +41,7 @@ def pose_loss_floor(data_path, gt_path, calib, dt: int = 1, step: int = 4, min_e
     (``from_mean``), and of the mean direction itself (``mean_direction``), over the windows with at least
     ``min_events`` events and GT translation (module docstring); ``at_start``: windows whose GT start
     the refinement could not improve."""
-    stereo = read_camchain(find_camchain(calib))
-    left, right = PinholeCamera.from_calibration(stereo.left), PinholeCamera.from_calibration(stereo.right)
+    left, right, _ = load_stereo_cameras(calib)
     data = MvsecData(data_path, "left").open()
     right_data = MvsecData(data_path, "right", tuple(data.sensor_size))
     gt = MvsecGT(gt_path)

@@ -745,12 +745,13 @@ def _last_good(ckpt_path: Path) -> str:
         return str(ckpt_path)
 
 
-def teacher_weight_at(config: TrainConfig, step: int) -> float:
-    """The teacher term's weight at optimiser step ``step`` (0-based): ``teacher_weight`` falling linearly
-    to 0 at ``teacher_steps``, 0 after."""
-    if config.teacher_weight <= 0 or config.teacher_steps < 1:
+def teacher_weight_at(config: TrainConfig, step: int, weight: float | None = None) -> float:
+    """The teacher term's weight at optimiser step ``step`` (0-based): ``teacher_weight`` (or ``weight``,
+    another teacher term on the same schedule) falling linearly to 0 at ``teacher_steps``, 0 after."""
+    weight = config.teacher_weight if weight is None else weight
+    if weight <= 0 or config.teacher_steps < 1:
         return 0.0
-    return float(config.teacher_weight) * max(0.0, 1.0 - step / config.teacher_steps)
+    return float(weight) * max(0.0, 1.0 - step / config.teacher_steps)
 
 
 def _loss_fn(flows, batch, config: TrainConfig, step: int = 0) -> dict:

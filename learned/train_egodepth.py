@@ -395,7 +395,7 @@ def _loss_fn(out_left, out_right, batch, config: EgoDepthConfig, step: int = 0) 
         if w > 0:
             terms["loss"] = terms["loss"] + w * lt
     if config.pose_teacher_weight > 0:  # the same schedule as the depth teacher's
-        w = float(config.pose_teacher_weight) * max(0.0, 1.0 - step / config.teacher_steps)
+        w = teacher_weight_at(config, step, config.pose_teacher_weight)
         lp = pose_teacher_loss(out_left, batch)
         terms["pose_teacher"] = lp.detach()
         terms["pose_teacher_weight"] = torch.tensor(w)
