@@ -36,17 +36,19 @@ from learned.train_egodepth import load_stereo_cameras
 __all__ = ["main", "pose_loss_floor"]
 
 
-def pose_loss_floor(data_path, gt_path, calib, dt: int = 1, step: int = 4, min_events: int = 1000) -> dict:
+def pose_loss_floor(data_path, gt_path, calib, dt: int = 1, step: int = 4, min_events: int = 1000,
+                    right_weight: float = 0.0) -> dict:
     """Per-window ARPE (deg) of the loss minimum from the GT motion (``from_gt``), from the mean direction
     (``from_mean``), and of the mean direction itself (``mean_direction``), over the windows with at least
     ``min_events`` events and GT translation (module docstring); ``at_start``: windows whose GT start
-    the refinement could not improve."""
+    the refinement could not improve. ``right_weight`` > 0: the right window's loss is added with that
+    weight (``StereoEgomotionSolver(refine_right_weight=...)``), at the right camera's view of the GT depth."""
     left, right, _ = load_stereo_cameras(calib)
     data = MvsecData(data_path, "left").open()
     right_data = MvsecData(data_path, "right", tuple(data.sensor_size))
     gt = MvsecGT(gt_path)
     try:
-        solver = StereoEgomotionSolver(left, right, right_data)
+        solver = StereoEgomotionSolver(left, right, right_data, refine_right_weight=right_weight)
         pts, poses = gt.pose_ts, gt.poses()
         cases = []
         for t0, t1, e0, e1 in data.frame_windows(dt, step):
@@ -58,20 +60,22 @@ def pose_loss_floor(data_path, gt_path, calib, dt: int = 1, step: int = 4, min_e
             depth = gt.depth(int(np.argmin(np.abs(gt.depth_ts - t0))))
             with np.errstate(divide="ignore", invalid="ignore"):
                 rho = np.where(np.isfinite(depth) & (depth > 0), 1.0 / depth, 0.0)
-            cases.append((data.events(e0, e1), t0, t1, rel, rho))
+            rev = right_data.events_between_times(t0, t1) if right_weight > 0 else None
+            cases.append((data.events(e0, e1), t0, t1, rel, rho, rev))
         if not cases:
             raise ValueError(f"{data_path}: no window with {min_events} events and GT motion")
         mean_dir = np.mean([c[3][:3, 3] / np.linalg.norm(c[3][:3, 3]) for c in cases], axis=0)
         mean_dir /= np.linalg.norm(mean_dir)
         from_gt, from_mean, baseline, at_start = [], [], [], 0
-        for ev, t0, t1, rel, rho in cases:
+        for ev, t0, t1, rel, rho, rev in cases:
             dur = t1 - t0
             t_gt = rel[:3, 3]
             w = rotation_matrix_to_rotvec(rel[:3, :3][None])[0] / dur
-            out = solver.refine_with_depth(ev, t0, t1, rho, w, t_gt / dur)
+            out = solver.refine_with_depth(ev, t0, t1, rho, w, t_gt / dur, right_events=rev)
             at_start += out is None
             from_gt.append(0.0 if out is None else arpe_deg(out[1], t_gt))
-            out = solver.refine_with_depth(ev, t0, t1, rho, np.zeros(3), mean_dir * np.linalg.norm(t_gt) / dur)
+            out = solver.refine_with_depth(ev, t0, t1, rho, np.zeros(3), mean_dir * np.linalg.norm(t_gt) / dur,
+                                           right_events=rev)
             from_mean.append(arpe_deg(mean_dir, t_gt) if out is None else arpe_deg(out[1], t_gt))
             baseline.append(arpe_deg(mean_dir, t_gt))
         return {"from_gt": np.array(from_gt), "from_mean": np.array(from_mean), "mean_direction": np.array(baseline),
@@ -90,9 +94,12 @@ def main(argv=None) -> int:
     ap.add_argument("--dt", type=int, default=1, choices=(1, 4))
     ap.add_argument("--step", type=int, default=4, help="every step-th window (default 4)")
     ap.add_argument("--min-events", type=int, default=1000, help="windows with fewer events are skipped")
+    ap.add_argument("--right-weight", type=float, default=0.0,
+                    help="add the right window's loss with this weight (default 0: the left window only)")
     args = ap.parse_args(argv)
     try:
-        r = pose_loss_floor(args.data, args.gt, args.calib, args.dt, args.step, args.min_events)
+        r = pose_loss_floor(args.data, args.gt, args.calib, args.dt, args.step, args.min_events,
+                            args.right_weight)
     except ValueError as exc:
         raise SystemExit(f"pose_loss_floor: {exc}") from exc
     print(f"{r['windows']} windows (dt = {args.dt}, every {args.step}th); ARPE deg, mean / median:")

@@ -67,6 +67,20 @@ held-out half-scale drive (s23, dt = 1): ARPE 34.9 -> 14.7 deg, ARRE 0.0221 -> 0
 (20.2 deg). It costs about 0.2-0.7 s per window on 2 cores (a window of 22,000 events: 1.0-1.2 s
 without, 1.4-1.8 s with).
 
+The right window in the refinement (2026-12-13, 23:45 UTC; ``refine_right_weight``, default 1): the
+right camera, at ``B = (b, 0, 0)`` in the left one's frame, moves with ``w`` and ``v + w x B``, so with
+its view of the matched depth (:meth:`StereoEgomotionSolver.right_inverse_depth`) its flow is linear in
+the same six parameters (:func:`rigid_linear_bases`), and its timestamp loss is added to the left
+one's: both windows are solved jointly. The direction search scores the left window alone; the 1 % test
+compares the left window's loss. Same cases, ARPE left only -> both windows: indoor dt = 4 20.5 -> 17.9
+/ 4.41 -> 5.17 deg, indoor dt = 1 45.6 -> 39.2 / 18.5 -> 14.6, driving dt = 1 5.0 -> 3.1 / 5.1 -> 4.9
+(mean of the six 16.5 -> 14.2 deg; ARRE driving 0.0023 -> 0.0015 / 0.0016 -> 0.0014 rad, indoor dt = 1
+seed 2 0.0013 -> 0.0010, the others within 0.0001; flow AEE lower in five, driving 0.668 -> 0.609 /
+0.557 -> 0.526 px); s23: 14.7 -> 12.5 deg, AEE 0.578 -> 0.520 px; s24 13.9 deg either way. About
+0.3-0.5 s more per window. With the GT depth and the GT start (``benchmarks/pose_loss_floor.py
+--right-weight 1``) the loss's own minimum barely moves (indoor dt = 4, seed 2: 3.60 -> 3.51 deg; s23
+4.03 -> 3.89 deg): twice the events do not lower that floor, so it is a bias of the objective, not noise.
+
 Flags (the monocular result is returned, scale unknown, depth stored as relative): ``no_right_events``
 (fewer than ``min_events`` right events), ``stereo_ambiguous`` (above); and the monocular flags.
 """
@@ -90,7 +104,7 @@ from .patch_model import PatchGrid
 from .rigid_fit import sphere_directions
 from .stereo_matching import fill_background, fill_nearest, match_disparity
 
-__all__ = ["DEPTH_FILLS", "DEPTH_METHODS", "DEFAULT_SPEEDS_M_PER_S", "StereoEgomotionSolver"]
+__all__ = ["DEPTH_FILLS", "DEPTH_METHODS", "DEFAULT_SPEEDS_M_PER_S", "StereoEgomotionSolver", "rigid_linear_bases"]
 
 #: The ways to make the monocular solve metric (see the module docstring).
 DEPTH_METHODS = ("matching", "scale")
@@ -114,6 +128,22 @@ def _ncc(a: np.ndarray, b: np.ndarray) -> float:
     b = b - b.mean()
     den = float(np.sqrt((a * a).sum() * (b * b).sum()))
     return float((a * b).sum() / den) if den > 0 else 0.0
+
+
+def rigid_linear_bases(camera: PinholeCamera, x, y, rho, baseline_m: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """``(Wu, Wv)``, each (N, 6): the rigid flow of the pixels ``(x, y)`` of ``camera`` at inverse depth ``rho``
+    (N,), linear in the left camera's motion ``theta = (w, v)``: ``u = Wu @ theta``. ``camera`` sits at
+    ``B = (baseline_m, 0, 0)`` in the left camera's frame with its axes (a rectified pair; 0: the left
+    camera itself), so it moves with ``w`` and ``v + w x B``:
+    ``u = Bu w + rho Au (v + C w)``, ``C w = w x B``."""
+    rho = np.asarray(rho, dtype=np.float64).ravel()
+    bu, bv = rotation_basis(camera, x, y)
+    au, av = translation_basis(camera, x, y)
+    if baseline_m:
+        b = float(baseline_m)
+        coupling = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, b], [0.0, -b, 0.0]])  # C w = w x (b, 0, 0)
+        bu, bv = bu + rho[:, None] * (au @ coupling), bv + rho[:, None] * (av @ coupling)
+    return np.hstack([bu, rho[:, None] * au]), np.hstack([bv, rho[:, None] * av])
 
 
 class StereoEgomotionSolver:
@@ -154,6 +184,8 @@ class StereoEgomotionSolver:
             directions, the median translational flows (px per window) of each, how many of the best
             starts are refined (0: no search), on how many events the starts are scored, and how far
             apart (deg) the kept starts' translations must be.
+        refine_right_weight: the weight of the right window's timestamp loss in the refinement (module
+            docstring; 0: the left window only).
     """
 
     method = "stereo-egomotion"
@@ -167,7 +199,8 @@ class StereoEgomotionSolver:
                  refine_max_events: int = 30000, refine_max_iter: int = 60,
                  refine_max_loss_increase: float = 0.01, refine_search_directions: int = 64,
                  refine_search_flow_px: tuple = (0.5, 1.5, 4.0), refine_search_keep: int = 3,
-                 refine_search_events: int = 7500, refine_search_separation_deg: float = 20.0) -> None:
+                 refine_search_events: int = 7500, refine_search_separation_deg: float = 20.0,
+                 refine_right_weight: float = 1.0) -> None:
         config = EgomotionConfig() if config is None else config
         speeds_m_per_s = DEFAULT_SPEEDS_M_PER_S if speeds_m_per_s is None else speeds_m_per_s
         if left.sensor_size != right.sensor_size:
@@ -235,6 +268,9 @@ class StereoEgomotionSolver:
         self.refine_search_events = int(refine_search_events)
         self.refine_search_flow_px = tuple(float(f) for f in flow_px)
         self.refine_search_separation_deg = float(refine_search_separation_deg)
+        if not refine_right_weight >= 0:
+            raise ValueError(f"refine_right_weight must be >= 0 (0: the left window only), got {refine_right_weight}")
+        self.refine_right_weight = float(refine_right_weight)
         self._directions = (sphere_directions(int(refine_search_directions)) if self.refine_search_keep
                             else np.zeros((0, 3)))
 
@@ -254,7 +290,8 @@ class StereoEgomotionSolver:
                        refine_search_flow_px=list(self.refine_search_flow_px),
                        refine_search_keep=self.refine_search_keep,
                        refine_search_events=self.refine_search_events,
-                       refine_search_separation_deg=self.refine_search_separation_deg)
+                       refine_search_separation_deg=self.refine_search_separation_deg,
+                       refine_right_weight=self.refine_right_weight)
         else:
             out.update(patch_px=self.patch_px, speeds_m_per_s=[float(self.speeds[0]), float(self.speeds[-1]),
                                                                  int(self.speeds.size)])
@@ -376,7 +413,9 @@ class StereoEgomotionSolver:
         vel = mono.linear_velocity * speed
         flow_out, loss_after = mono.flow_px_per_s, mono.loss_after
         if self.refine_motion:
-            refined = self._refine_motion(events, t0_s, duration, inverse_depth, omega, vel, search=True)
+            right_view = (right, self.right_inverse_depth(inverse_depth)) if self.refine_right_weight > 0 else None
+            refined = self._refine_motion(events, t0_s, duration, inverse_depth, omega, vel, search=True,
+                                          right_view=right_view)
             if refined is not None and not refined[2] <= mono.loss_after * (1.0 + self.refine_max_loss_increase):
                 refined = None  # the matched depth explains the events clearly worse than the monocular one
             if refined is not None:
@@ -388,36 +427,74 @@ class StereoEgomotionSolver:
                        seconds=mono.seconds + time.perf_counter() - start, extras={**mono.extras, **extras})
 
     def refine_with_depth(self, events: Events, t0_s: float, t1_s: float, inverse_depth, omega, vel,
-                          search: bool = False):
+                          search: bool = False, right_events: Events | None = None):
         """The motion refinement on its own: ``(w [rad/s], v [m/s], loss_after)`` minimising the timestamp
         loss of the left window ``events`` over ``[t0_s, t1_s)`` with the metric ``inverse_depth`` (H, W; 1/m,
         0 = infinitely far) held fixed, from ``(omega, vel)`` (with ``search``, also from the direction
         search's starts, as the solver does); None where the start is already the lowest (or the solve
-        fails). From the GT depth and motion, without the search, it finds the loss's own minimum nearest
-        the truth (``benchmarks/pose_loss_floor.py``)."""
+        fails). With ``right_events`` and ``refine_right_weight`` > 0 the right window's loss is added, at
+        the right camera's view of ``inverse_depth`` (:meth:`right_inverse_depth`); ``loss_after`` is the
+        left window's. From the GT depth and motion, without the search, it finds the loss's own minimum
+        nearest the truth (``benchmarks/pose_loss_floor.py``)."""
         rho = np.asarray(inverse_depth, dtype=np.float64)
         if rho.shape != tuple(self.left.sensor_size) or not np.all(np.isfinite(rho)):
             raise ValueError(f"inverse_depth must be finite and {tuple(self.left.sensor_size)}, got {rho.shape}")
-        return self._refine_motion(events, float(t0_s), float(t1_s) - float(t0_s), rho, omega, vel, search)
+        right_view = None
+        if right_events is not None and self.refine_right_weight > 0:
+            self.right.check_sensor_size(right_events.sensor_size)
+            right_view = (right_events, self.right_inverse_depth(rho))
+        return self._refine_motion(events, float(t0_s), float(t1_s) - float(t0_s), rho, omega, vel, search,
+                                   right_view)
 
-    def _rigid_objective(self, win, inverse_depth: np.ndarray, max_events: int):
+    def right_inverse_depth(self, inverse_depth: np.ndarray) -> np.ndarray:
+        """The right camera's inverse depth (H, W; 1/m) of the left camera's dense ``inverse_depth``: each
+        left pixel moved to its right pixel ``x - (cx_l - cx_r) - fx b rho`` (rounded; the nearest point
+        wins where several land on one pixel), the pixels no left pixel reaches (occluded from the left,
+        or outside its view) filled along the row from the farther side, then from the nearest."""
+        rho = np.asarray(inverse_depth, dtype=np.float64)
+        h, w = rho.shape
+        disparity = rho * (self.left.fx * self.right.baseline_m)
+        cols = np.rint(np.arange(w)[None, :] - (self.left.cx - self.right.cx) - disparity).astype(np.int64)
+        rows = np.broadcast_to(np.arange(h)[:, None], (h, w))
+        inside = (cols >= 0) & (cols < w)
+        out = np.full(h * w, -np.inf)
+        np.maximum.at(out, rows[inside] * w + cols[inside], disparity[inside])
+        out = np.where(np.isfinite(out), out, np.nan).reshape(h, w)
+        if not np.isfinite(out).any():
+            return np.zeros((h, w))
+        return fill_nearest(fill_background(out)) / (self.left.fx * self.right.baseline_m)
+
+    def _rigid_objective(self, win, inverse_depth: np.ndarray, max_events: int, right_view=None):
         """``(fun, wu, wv, level)``: the timestamp loss of ``max_events`` events of ``win`` (stride subsample)
         as a function of ``theta = (w, v)`` per window with ``inverse_depth`` held fixed, and its gradient.
 
         With the depth known the rigid flow is linear in the six parameters, ``u = Bu w + rho Au v``
         (per-window units), so each evaluation is one fused kernel call
-        (:meth:`cmax.loss_kernels.TimestampLoss.linear_field`), as the rotation solve's."""
-        level, xs, ys = self.mono._level(win, None, 1.0, max_events)
-        rho = sample(inverse_depth, xs, ys)
-        bu, bv = rotation_basis(self.left, xs, ys)
-        au, av = translation_basis(self.left, xs, ys)
-        wu = np.ascontiguousarray(np.hstack([bu, rho[:, None] * au]) * level.scale)
-        wv = np.ascontiguousarray(np.hstack([bv, rho[:, None] * av]) * level.scale)
+        (:meth:`cmax.loss_kernels.TimestampLoss.linear_field`), as the rotation solve's. ``right_view``
+        (the right window, prepared, and its inverse depth): ``refine_right_weight`` times the right
+        window's loss is added. The right camera, at ``B = (b, 0, 0)`` in the left camera's frame, moves
+        with ``w`` and ``v + w x B``, so its flow is linear in ``theta`` too. ``wu``, ``wv`` and ``level``
+        are the left window's."""
+        def terms(camera, win, rho_map, baseline_m):
+            level, xs, ys = self.mono._level(win, None, 1.0, max_events)
+            wu, wv = rigid_linear_bases(camera, xs, ys, sample(rho_map, xs, ys), baseline_m)
+            return level, np.ascontiguousarray(wu * level.scale), np.ascontiguousarray(wv * level.scale)
+
+        level, wu, wv = terms(self.left, win, inverse_depth, 0.0)
         idx = np.ascontiguousarray(np.broadcast_to(np.arange(6), wu.shape))
+        if right_view is not None:
+            rlevel, rwu, rwv = terms(self.right, right_view[0], right_view[1], self.right.baseline_m)
+            ridx = np.ascontiguousarray(np.broadcast_to(np.arange(6), rwu.shape))
+            weight = self.refine_right_weight
 
         def fun(theta):
             value, grad = level.loss.linear_field(level.x, level.y, level.tau, level.pol, idx, wu, idx, wv, theta)
-            return value / level.z, grad / level.z
+            value, grad = value / level.z, grad / level.z
+            if right_view is not None:
+                rvalue, rgrad = rlevel.loss.linear_field(rlevel.x, rlevel.y, rlevel.tau, rlevel.pol, ridx, rwu,
+                                                         ridx, rwv, theta)
+                value, grad = value + weight * rvalue / rlevel.z, grad + (weight / rlevel.z) * rgrad
+            return value, grad
 
         return fun, wu, wv, level
 
@@ -426,7 +503,8 @@ class StereoEgomotionSolver:
         ``refine_search_directions`` at each flow of ``refine_search_flow_px`` (px per window, the median
         over the events), with the rotation of ``here`` and with none, scored on ``refine_search_events``
         events; the ``refine_search_keep`` best whose translations lie more than
-        ``refine_search_separation_deg`` apart."""
+        ``refine_search_separation_deg`` apart. The starts are scored on the left window alone (scoring the
+        right one too gave the same accuracy at a third more time)."""
         fun, wu, wv, level = self._rigid_objective(win, inverse_depth, self.refine_search_events)
         # px of translational flow per metre per window at the scored events, for every direction
         mag = np.hypot(wu[:, 3:] @ self._directions.T, wv[:, 3:] @ self._directions.T) / level.scale
@@ -450,15 +528,20 @@ class StereoEgomotionSolver:
         return kept
 
     def _refine_motion(self, events: Events, t0_s: float, duration: float, inverse_depth: np.ndarray, omega, vel,
-                       search: bool = False):
+                       search: bool = False, right_view=None):
         """(w [rad/s], v [m/s], loss_after) minimising the timestamp loss with ``inverse_depth`` (1/m, dense)
         held fixed, from ``(omega, vel)`` (and, with ``search``, from the direction search's best starts too:
-        the lowest of the refined minima wins); None where the start is already the lowest or the solve fails."""
+        the lowest of the refined minima wins); None where the start is already the lowest or the solve fails.
+        ``right_view``: (the right window's events, the right camera's inverse depth), whose loss is added
+        (:meth:`_rigid_objective`); ``loss_after`` is the left window's."""
         mono = self.mono
         win = mono._prepare(events, t0_s, t0_s + duration)
         if isinstance(win, str):
             return None
-        fun, wu, wv, level = self._rigid_objective(win, inverse_depth, self.refine_max_events)
+        if right_view is not None:
+            rwin = mono._prepare(right_view[0], t0_s, t0_s + duration)
+            right_view = None if isinstance(rwin, str) else (rwin, np.asarray(right_view[1], np.float64))
+        fun, wu, wv, level = self._rigid_objective(win, inverse_depth, self.refine_max_events, right_view)
         # bounds: per parameter (the others at zero), 90 % of the events' flows within the canvas margin
         # (a bound from the largest flow would hold v to the nearest matched point: 0.1 m per window at
         # MVSEC's baseline, below a car's motion per frame)

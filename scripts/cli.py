@@ -16,7 +16,8 @@ entry. Errors from bad input print one line ``cmax: error: ...`` and exit with s
 (stereo, from the right camera of the same MVSEC file), which ``cmax evaluate`` scores;
 ``--flicker-filter [--flicker-hz HZ]`` drops flickering pixels' events first (:mod:`cmax.flicker`);
 ``--rigid-init flow|sweep`` picks the start of the 6-DoF solve (:class:`cmax.egomotion.EgomotionConfig`);
-``--stereo-depth matching|scale`` how stereo-egomotion makes depth and speed metric (:mod:`cmax.stereo`).
+``--stereo-depth matching|scale`` how stereo-egomotion makes depth and speed metric (:mod:`cmax.stereo`);
+``--stereo-right-weight W`` the right window's weight in its motion refinement (default 1; 0: left only).
 
 ``cmax evaluate --data D --gt G --pred RESULT.h5 --dt 1|4 [--protocol evflownet|standard] --out DIR``
 scores a result file against MVSEC ground truth (:func:`eval.evaluate.evaluate_flow`): writes
@@ -114,6 +115,9 @@ def _add_solve(p: argparse.ArgumentParser) -> None:
                    help="stereo-egomotion: matching (default: dense disparity by matching the left and right "
                         "motion-compensated event images) or scale (one speed, then a per-patch factor, on the "
                         "monocular depth)")
+    p.add_argument("--stereo-right-weight", type=float, default=None, metavar="W",
+                   help="stereo-egomotion (matching): weight of the right window's timestamp loss in the motion "
+                        "refinement on the matched depth (default 1: both cameras alike; 0: the left window only)")
 
 
 #: ``cmax solve --method`` choices.
@@ -159,7 +163,8 @@ def _egomotion_solver(args, source):
                                "camera's events come from the same file)")
             right_cam = PinholeCamera.from_calibration(stereo.right)
             right = MvsecData(source.path, "right", tuple(source.sensor_size))
-            solver = StereoEgomotionSolver(cam, right_cam, right, config, depth_method=args.stereo_depth)
+            extra = {} if args.stereo_right_weight is None else {"refine_right_weight": args.stereo_right_weight}
+            solver = StereoEgomotionSolver(cam, right_cam, right, config, depth_method=args.stereo_depth, **extra)
             attrs["stereo"] = solver.settings()
             attrs["linear_velocity_unit"] = "m/s"
             attrs["inverse_depth_unit"] = "1/m"
@@ -198,6 +203,11 @@ def _check_solve_args(args) -> None:
         raise CliError("--rigid-init applies to --method egomotion|stereo-egomotion")
     if args.stereo_depth != "matching" and args.method != "stereo-egomotion":
         raise CliError("--stereo-depth applies to --method stereo-egomotion")
+    if args.stereo_right_weight is not None and (args.method != "stereo-egomotion" or args.stereo_depth != "matching"):
+        raise CliError("--stereo-right-weight applies to --method stereo-egomotion --stereo-depth matching")
+    if args.stereo_right_weight is not None and not (math.isfinite(args.stereo_right_weight)
+                                                     and args.stereo_right_weight >= 0):
+        raise CliError(f"--stereo-right-weight must be a finite weight >= 0, got {args.stereo_right_weight}")
     if args.flicker_hz is not None and not (math.isfinite(args.flicker_hz) and args.flicker_hz > 0):
         raise CliError(f"--flicker-hz must be a positive frequency, got {args.flicker_hz}")
     if args.flicker_hz is not None and not args.flicker_filter:

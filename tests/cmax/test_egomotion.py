@@ -148,7 +148,10 @@ def test_stereo_makes_speed_and_depth_metric(method):
     # the median of three dither seeds (see test_rigid_motion_direction_and_depth_order). Measured over
     # seeds 0-4 (2026-12-13, with the left-right check and the two shift windows): matching (motion refined
     # on the matched depth): speed 0.966-0.996 m/s, direction 0.8-2.9 deg off, |w error| 0.0003-0.0014
-    # rad/s, box 0.1236-0.1250 1/m, wall 0.0299-0.0300 1/m (93 % of the event pixels matched; before the
+    # rad/s (with the direction search, 23:45 UTC: 0.990-1.000 m/s, 0.7-1.6 deg, 0.0006-0.0019 rad/s; with
+    # the right window's loss added as well, the default since 23:45 UTC: 0.979-0.997 m/s, 0.4-2.0 deg,
+    # 0.0003-0.0008 rad/s, although this right window moves with the left flow, not the right camera's),
+    # box 0.1236-0.1250 1/m, wall 0.0299-0.0300 1/m (93 % of the event pixels matched; before the
     # checks 0.945-0.991 m/s, 0.6-2.8 deg, 99 %); without the refinement the monocular direction stays 22-25
     # deg off (speed 1.16-1.36); scale: speed 1.15-1.36 m/s, box 0.136-0.145 1/m, wall 0.0305-0.0314 1/m
     box_tol, wall_tol, speed_tol = {"matching": (0.06, 0.02, 0.15), "scale": (0.25, 0.15, 0.5)}[method]
