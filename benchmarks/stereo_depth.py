@@ -9,7 +9,8 @@ For each case ``SCENE:DT`` it simulates ``SCENE`` (``cmax simulate``, both camer
 resolution; reused when ``DIR`` already holds it), solves its windows of ``DT`` frames
 (``--frame-step 4``: 16 windows in 2 s) with ``cmax solve --method stereo-egomotion --stereo-depth M``
 for both methods, scores them with ``cmax evaluate --all-windows``, and prints the depth error at 10 m
-over the windows the solve reports ``ok`` (the monocular solve calls slow windows ``no_motion``).
+over the windows the solve reports ``ok`` or, with matching, ``no_motion_depth`` (the monocular solve calls
+slow windows ``no_motion``; stereo matching gives them depth all the same).
 Beside it: the mean GT depth of the pixels it is measured on (event pixels with GT depth under 10 m,
 the depth frames ``cmax evaluate`` uses, of the windows the matching solve scored), the issue's bar
 (10 % of that mean), ARPE and ARRE, and the solver's seconds per window (wall time, for scale only: an accuracy
@@ -29,7 +30,7 @@ import numpy as np
 
 from cmax.mvsec import MvsecData
 from cmax.result_file import read_result
-from cmax.stereo import DEPTH_METHODS
+from cmax.stereo import DEPTH_METHODS, NO_MOTION_DEPTH
 from eval.metrics import event_count_image
 from eval.mvsec_gt import MvsecGT
 from eval.simulator import simulate
@@ -99,8 +100,9 @@ def main(argv=None) -> int:
             frames.append(m.get("depth_details", {}).get("per_threshold", {}).get("10", {}).get("n_frames", 0))
             arpes.append(m.get("egomotion", {}).get("arpe_deg", float("nan")))
             arres.append(m.get("egomotion", {}).get("arre_rad", float("nan")))
-        # over the windows the matching solve scored (status ok)
-        ok = np.flatnonzero(np.array(read_result(out / f"{name}_dt{dt}_matching.h5", load_flow=False).status) == "ok")
+        # over the windows the matching solve's depth is scored on (status ok or no_motion_depth)
+        status = np.array(read_result(out / f"{name}_dt{dt}_matching.h5", load_flow=False).status)
+        ok = np.flatnonzero(np.isin(status, ["ok", NO_MOTION_DEPTH]))
         mean = mean_gt_depth(data, gt, dt, 4, ok) if ok.size else float("nan")
         cells = ([f"{e:.3f} m ({n} windows)" for e, n in zip(errors, frames, strict=True)]
                  + [f"{a:.1f} deg / {r:.4f} rad" for a, r in zip(arpes, arres, strict=True)]

@@ -77,12 +77,17 @@ compares the left window's loss. Same cases, ARPE left only -> both windows: ind
 (mean of the six 16.5 -> 14.2 deg; ARRE driving 0.0023 -> 0.0015 / 0.0016 -> 0.0014 rad, indoor dt = 1
 seed 2 0.0013 -> 0.0010, the others within 0.0001; flow AEE lower in five, driving 0.668 -> 0.609 /
 0.557 -> 0.526 px); s23: 14.7 -> 12.5 deg, AEE 0.578 -> 0.520 px; s24 13.9 deg either way. About
-0.3-0.5 s more per window. With the GT depth and the GT start (``benchmarks/pose_loss_floor.py
---right-weight 1``) the loss's own minimum barely moves (indoor dt = 4, seed 2: 3.60 -> 3.51 deg; s23
-4.03 -> 3.89 deg): twice the events do not lower that floor, so it is a bias of the objective, not noise.
+0.5 s more per window (indoor dt = 4, seed 1: 1.75 -> 2.22 s, alternating runs alone on 2 cores).
+With the GT depth and the GT start (``benchmarks/pose_loss_floor.py --right-weight 1``) the loss's own
+minimum barely moves (indoor dt = 4, seed 2: 3.60 -> 3.51 deg; s23 4.03 -> 3.89 deg): twice the events
+do not lower that floor, so it is a bias of the objective, not noise.
 
 Flags (the monocular result is returned, scale unknown, depth stored as relative): ``no_right_events``
 (fewer than ``min_events`` right events), ``stereo_ambiguous`` (above); and the monocular flags.
+Stereo matching needs no motion: a window the monocular solve calls ``no_motion`` (with
+``"matching"`` and ``static_depth``, the default) matches its unwarped left and right events and is
+returned as :data:`NO_MOTION_DEPTH`, velocities zero and metric depth (it stays ``no_motion`` where the
+match is not convincing or the right window is empty).
 """
 
 from __future__ import annotations
@@ -104,7 +109,8 @@ from .patch_model import PatchGrid
 from .rigid_fit import sphere_directions
 from .stereo_matching import fill_background, fill_nearest, match_disparity
 
-__all__ = ["DEPTH_FILLS", "DEPTH_METHODS", "DEFAULT_SPEEDS_M_PER_S", "StereoEgomotionSolver", "rigid_linear_bases"]
+__all__ = ["DEPTH_FILLS", "DEPTH_METHODS", "DEFAULT_SPEEDS_M_PER_S", "NO_MOTION_DEPTH", "StereoEgomotionSolver",
+           "rigid_linear_bases"]
 
 #: The ways to make the monocular solve metric (see the module docstring).
 DEPTH_METHODS = ("matching", "scale")
@@ -112,6 +118,11 @@ DEPTH_METHODS = ("matching", "scale")
 #: How ``"matching"`` fills the pixels without a match: along the row from the farther side, or from the
 #: nearest match in any direction.
 DEPTH_FILLS = ("background", "nearest")
+
+#: The status of a window the monocular solve calls ``no_motion`` (velocities zero) whose metric depth
+#: comes from matching its unwarped left and right events (``static_depth``): ``cmax evaluate`` scores
+#: its depth, not its flow or motion.
+NO_MOTION_DEPTH = "no_motion_depth"
 
 #: Candidate camera speeds of the scale search: 1 cm/s to 30 m/s, 97 steps (about 8.7 % apart).
 DEFAULT_SPEEDS_M_PER_S = np.geomspace(0.01, 30.0, 97)
@@ -186,6 +197,9 @@ class StereoEgomotionSolver:
             apart (deg) the kept starts' translations must be.
         refine_right_weight: the weight of the right window's timestamp loss in the refinement (module
             docstring; 0: the left window only).
+        static_depth: (``"matching"``) windows the monocular solve calls ``no_motion`` get the metric depth
+            of their unwarped events, status :data:`NO_MOTION_DEPTH` (the velocities stay zero); False:
+            they stay ``no_motion`` without depth.
     """
 
     method = "stereo-egomotion"
@@ -200,7 +214,7 @@ class StereoEgomotionSolver:
                  refine_max_loss_increase: float = 0.01, refine_search_directions: int = 64,
                  refine_search_flow_px: tuple = (0.5, 1.5, 4.0), refine_search_keep: int = 3,
                  refine_search_events: int = 7500, refine_search_separation_deg: float = 20.0,
-                 refine_right_weight: float = 1.0) -> None:
+                 refine_right_weight: float = 1.0, static_depth: bool = True) -> None:
         config = EgomotionConfig() if config is None else config
         speeds_m_per_s = DEFAULT_SPEEDS_M_PER_S if speeds_m_per_s is None else speeds_m_per_s
         if left.sensor_size != right.sensor_size:
@@ -271,6 +285,7 @@ class StereoEgomotionSolver:
         if not refine_right_weight >= 0:
             raise ValueError(f"refine_right_weight must be >= 0 (0: the left window only), got {refine_right_weight}")
         self.refine_right_weight = float(refine_right_weight)
+        self.static_depth = bool(static_depth)
         self._directions = (sphere_directions(int(refine_search_directions)) if self.refine_search_keep
                             else np.zeros((0, 3)))
 
@@ -291,7 +306,7 @@ class StereoEgomotionSolver:
                        refine_search_keep=self.refine_search_keep,
                        refine_search_events=self.refine_search_events,
                        refine_search_separation_deg=self.refine_search_separation_deg,
-                       refine_right_weight=self.refine_right_weight)
+                       refine_right_weight=self.refine_right_weight, static_depth=self.static_depth)
         else:
             out.update(patch_px=self.patch_px, speeds_m_per_s=[float(self.speeds[0]), float(self.speeds[-1]),
                                                                  int(self.speeds.size)])
@@ -348,14 +363,17 @@ class StereoEgomotionSolver:
     def solve(self, events: Events, t0_s: float, t1_s: float, right_events: Events | None = None) -> EgomotionResult:
         start = time.perf_counter()
         mono = self.mono.solve(events, t0_s, t1_s)
-        if mono.status != "ok":
+        static = mono.status == "no_motion" and self.depth_method == "matching" and self.static_depth
+        if mono.status != "ok" and not static:
             return mono
         right = self._right_events(t0_s, t1_s) if right_events is None else right_events
         self.right.check_sensor_size(right.sensor_size)
         if len(right) < max(1, self.config.min_events):
-            return replace(mono, status="no_right_events", seconds=time.perf_counter() - start)
+            return mono if static else replace(mono, status="no_right_events", seconds=time.perf_counter() - start)
         duration = float(t1_s) - float(t0_s)
         flow = mono.flow_px_per_s.astype(np.float64)
+        if static:
+            return self._static(mono, events, right, float(t0_s), duration, start)
         if self.depth_method == "matching":
             return self._matching(mono, events, right, float(t0_s), duration, flow, start)
         return self._scale(mono, events, right, float(t0_s), duration, flow, start)
@@ -375,13 +393,14 @@ class StereoEgomotionSolver:
         dt = (tau_ref - tau) * duration
         return x + dt * sample(flow[0], x, y), y + dt * sample(flow[1], x, y), pol, x, y
 
-    def _matching(self, mono: EgomotionResult, events: Events, right: Events, t0_s: float, duration: float,
-                  flow: np.ndarray, start: float) -> EgomotionResult:
+    def _match_depth(self, events: Events, right: Events, t0_s: float, duration: float, flow: np.ndarray):
+        """The matched metric depth of a window whose events ``flow`` (px/s, (2, H, W)) warps to its start:
+        ``(inverse_depth (H, W) 1/m, disparity (NaN: not matched), matched event pixels, extras)``, with
+        ``inverse_depth`` None where the match is not convincing (``stereo_ambiguous``)."""
         h, w = self.left.sensor_size
         lx, ly, lpol, x0, y0 = self._warped(events, flow, t0_s, duration, 0.0)
         rx, ry, rpol, _, _ = self._warped(right, flow, t0_s, duration, 0.0)
         shift = self.left.cx - self.right.cx
-        fb = self.left.fx * self.right.baseline_m
         disparity, peak = match_disparity(self._image(lx - shift, ly, lpol), self._image(rx, ry, rpol),
                                           self.max_disparity_px, self.match_radius, self.match_shift_window,
                                           self.match_min_ncc, self.match_lr_tolerance_px)
@@ -395,12 +414,32 @@ class StereoEgomotionSolver:
                   "stereo_ncc": np.float64(np.median(peak[matched])) if matched.any() else np.float64(np.nan)}
         convincing = matched.any() and extras["stereo_ncc"] >= self.min_median_ncc
         if fraction < self.min_matched_fraction or not convincing:
-            return replace(mono, status="stereo_ambiguous", seconds=time.perf_counter() - start,
-                           extras={**mono.extras, **extras})
+            return None, disparity, matched, extras
         known = np.where(matched, disparity, np.nan)
         if self.depth_fill == "background":
             known = fill_background(known)
-        inverse_depth = fill_nearest(known) / fb
+        return fill_nearest(known) / (self.left.fx * self.right.baseline_m), disparity, matched, extras
+
+    def _static(self, mono: EgomotionResult, events: Events, right: Events, t0_s: float, duration: float,
+                start: float) -> EgomotionResult:
+        """A window the monocular solve calls ``no_motion``: the events need no warp, so the unwarped left
+        and right images are matched; the velocities stay zero. Status ``no_motion_depth`` (the metric
+        depth is scored, the motion is not), or the monocular ``no_motion`` when the match is not
+        convincing."""
+        inverse_depth, _, _, extras = self._match_depth(events, right, t0_s, duration,
+                                                        np.zeros((2, *self.left.sensor_size)))
+        if inverse_depth is None:
+            return replace(mono, extras={**mono.extras, **extras})
+        return replace(mono, inverse_depth=inverse_depth.astype(np.float32), metric=True, status=NO_MOTION_DEPTH,
+                       seconds=mono.seconds + time.perf_counter() - start, extras={**mono.extras, **extras})
+
+    def _matching(self, mono: EgomotionResult, events: Events, right: Events, t0_s: float, duration: float,
+                  flow: np.ndarray, start: float) -> EgomotionResult:
+        fb = self.left.fx * self.right.baseline_m
+        inverse_depth, disparity, matched, extras = self._match_depth(events, right, t0_s, duration, flow)
+        if inverse_depth is None:
+            return replace(mono, status="stereo_ambiguous", seconds=time.perf_counter() - start,
+                           extras={**mono.extras, **extras})
         rho1 = mono.inverse_depth.astype(np.float64)
         ratio = rho1[matched] / (disparity[matched] / fb)
         ratio = ratio[np.isfinite(ratio) & (ratio > 0)]

@@ -61,7 +61,10 @@ Optional depth and egomotion (used when the result file has these extra per-wind
 * ``depth_m`` (K, H, W) metres, or ``inverse_depth`` (K, H, W) 1/m (``depth = 1 / inverse_depth``;
   non-positive values are infinite depth): compared with the GT depth frame nearest to ``t0``
   (within half a GT depth interval) over pixels with events, at 10/20/30 m
-  (:func:`eval.metrics.depth_errors`, MVSEC.md section 5).
+  (:func:`eval.metrics.depth_errors`, MVSEC.md section 5). Depth is scored on the windows whose
+  flow is (status ``ok``), and also on those flagged :data:`DEPTH_ONLY_STATUSES` (the stereo solver's
+  ``no_motion_depth``: the camera barely moves, the depth is metric from stereo matching alone);
+  ``depth_details["n_depth_only_windows"]`` counts the latter.
 * ``angular_velocity_rad_per_s`` (K, 3) and optionally ``linear_velocity`` (K, 3) (any unit; only
   the direction is scored): the camera's velocity in its own frame at ``t0``, constant over the
   window, so the predicted relative pose is ``R = exp(hat(w) (t1 - t0))``, ``t = v (t1 - t0)``; compared
@@ -87,6 +90,7 @@ from cmax.atomic import write_text_atomic
 from cmax.events import EventsError
 from cmax.mvsec import MvsecData, MvsecFormatError
 from cmax.result_file import ResultFileError, read_result, read_window_flow
+from cmax.stereo import NO_MOTION_DEPTH
 from eval.flow_gt import FlowGTError, propagate_flow_gt
 from eval.metrics import (
     MetricsError,
@@ -466,6 +470,10 @@ class _Parts:
 
 # ------------------------------------------------------------------------------------------ depth, egomotion
 
+#: Window statuses whose depth is scored although their flow and motion are not (module docstring).
+DEPTH_ONLY_STATUSES = (NO_MOTION_DEPTH,)
+
+
 def _depth_frame(inp: _Inputs, k: int, key: str, dts: np.ndarray, half: float):
     """(predicted depth [m], GT depth [m], event mask) of window ``k`` (the GT depth frame nearest its
     start), or None where no GT depth frame is within half a depth period or the window has no event."""
@@ -742,13 +750,18 @@ def evaluate_flow(data_path, gt_path, pred_path, dt: int, protocol: str | FlowPr
         fig_paths: list[str] = []
         depth_key = next((key for key in ("depth_m", "inverse_depth") if key in inp.pred.extras), None)
         if depth_key is not None:
-            d = _evaluate_depth(inp, eligible, depth_key)
+            # windows whose depth is scored although their flow and motion are not (a flag of their own)
+            depth_only = [r["k"] for r in records
+                          if r["status"] in {f"pred_not_ok: {s}" for s in DEPTH_ONLY_STATUSES}
+                          and (sec is None or (sec[0] <= r["t0_s"] and r["t1_s"] <= sec[1]))]
+            depth_ks = sorted(eligible + depth_only)
+            d = _evaluate_depth(inp, depth_ks, depth_key)
             if d is not None:
                 if "depth" in d:
                     metrics["depth"] = d["depth"]
-                metrics["depth_details"] = d["details"]
+                metrics["depth_details"] = {**d["details"], "n_depth_only_windows": len(depth_only)}
                 if figures > 0:
-                    fig_paths += _depth_figures(inp, eligible, depth_key, out_dir, figures, sequence, method)
+                    fig_paths += _depth_figures(inp, depth_ks, depth_key, out_dir, figures, sequence, method)
         if "angular_velocity_rad_per_s" in inp.pred.extras:
             e = _evaluate_egomotion(inp, eligible)
             if e is not None and "egomotion" in e:

@@ -21,12 +21,13 @@ Depth teacher (optional, ``teacher_files``: one result file of ``cmax solve DATA
 stereo-egomotion --window-events N --calib C`` per data file, no ground truth): each sample then also
 holds ``teacher_disparity`` (1, h, w) float32, the classical stereo solver's metric inverse depth of
 the sample's window (``inverse_depth``, 1/m) as left-camera disparity ``fx b rho`` in px over the crop,
-NaN where the solver gave none (a window it flagged, or no finite depth). Used by
+NaN where the solver gave none (a window it flagged, or no finite depth; a ``no_motion_depth`` window, which
+the camera barely moves in, has the matched depth all the same and gives it). Used by
 :func:`learned.egodepth_loss.disparity_teacher_loss`. Where the teacher file also holds the solver's
 metric motion (``angular_velocity_rad_per_s``, ``linear_velocity`` [m/s], as every stereo solve writes),
 the sample holds ``teacher_pose`` (6,) float32 too: that motion over the sample's span ``t1 - t0`` in the
 network's terms (:func:`learned.egodepth_geometry.relative_motion_to_pose` of ``exp(w (t1 - t0))`` and
-``v (t1 - t0)``), NaN for a window the solver flagged. Used by
+``v (t1 - t0)``), NaN for a window the solver flagged (``no_motion_depth`` included). Used by
 :func:`learned.egodepth_loss.pose_teacher_loss`.
 
 Checks (errors name the file and the key): the right camera absent (group ``davis/right``) or without
@@ -49,6 +50,7 @@ from torch.utils.data import Dataset
 from cmax.camera import PinholeCamera
 from cmax.mvsec import MvsecData, MvsecFormatError
 from cmax.result_file import ResultFileError, read_result, read_window_array
+from cmax.stereo import NO_MOTION_DEPTH
 
 from .dataset import EventWindowDataset, _check_teacher, collate_event_windows
 from .egodepth_geometry import crop_intrinsics, relative_motion_to_pose
@@ -98,10 +100,12 @@ def check_stereo_file(left_path: str | os.PathLike, right_path: str | os.PathLik
         right.close()
 
 
-def _check_teacher_depth(tpath: Path, data_path: Path, num_events: int) -> tuple[np.ndarray, np.ndarray | None]:
+def _check_teacher_depth(tpath: Path, data_path: Path,
+                         num_events: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """A depth teacher must hold the stereo solver's metric ``inverse_depth`` (ValueError naming the key);
-    returns which of its windows are ``ok`` (the others give no teacher) and, where the file holds the
-    motion, the (K, 6) angular [rad/s] and linear [m/s] velocities of its windows (else None)."""
+    returns which of its windows give a depth teacher (``ok`` and ``no_motion_depth``), which a motion
+    teacher (``ok``), and, where the file holds the motion, the (K, 6) angular [rad/s] and linear [m/s]
+    velocities of its windows (else None)."""
     try:
         r = read_result(tpath, load_flow=False)
     except ResultFileError as exc:
@@ -117,7 +121,8 @@ def _check_teacher_depth(tpath: Path, data_path: Path, num_events: int) -> tuple
     if "angular_velocity_rad_per_s" in extras and "linear_velocity" in extras:
         motion = np.hstack([np.asarray(extras["angular_velocity_rad_per_s"], np.float64).reshape(-1, 3),
                             np.asarray(extras["linear_velocity"], np.float64).reshape(-1, 3)])
-    return np.asarray(r.ok, dtype=bool), motion
+    status = np.asarray(r.status)
+    return np.isin(status, ["ok", NO_MOTION_DEPTH]), status == "ok", motion
 
 
 class StereoEventWindowDataset(Dataset):
@@ -166,7 +171,8 @@ class StereoEventWindowDataset(Dataset):
                                        camera="left", random_crop=random_crop, random_start=random_start)
         self.files, self.right_files = files, right
         self.teacher_files = None
-        self._teacher_ok: list[np.ndarray] = []
+        self._teacher_ok: list[np.ndarray] = []  # per window: a depth teacher
+        self._teacher_moved: list[np.ndarray] = []  # per window: a motion teacher
         self._teacher_motion: list[np.ndarray | None] = []
         if teacher_files is not None:
             self.teacher_files = [Path(t) for t in teacher_files]
@@ -178,8 +184,9 @@ class StereoEventWindowDataset(Dataset):
                                                 strict=True):
                 _check_teacher(tpath, path, num_events, int(count), size, "StereoEventWindowDataset",
                                " --method stereo-egomotion --calib CALIB")
-                ok, motion = _check_teacher_depth(tpath, path, num_events)
+                ok, moved, motion = _check_teacher_depth(tpath, path, num_events)
                 self._teacher_ok.append(ok)
+                self._teacher_moved.append(moved)
                 self._teacher_motion.append(motion)
         self.left_camera, self.right_camera = left_camera, right_camera
         self.rectify = None if rectify is None else dict(rectify)
@@ -265,7 +272,7 @@ class StereoEventWindowDataset(Dataset):
             motion = self._teacher_motion[f]
             if motion is not None:
                 pose = np.full(6, np.nan)
-                if self._teacher_ok[f][k] and np.all(np.isfinite(motion[k])):
+                if self._teacher_moved[f][k] and np.all(np.isfinite(motion[k])):
                     span = t1 - t0
                     rot = Rotation.from_rotvec(motion[k, :3] * span).as_matrix()
                     pose = relative_motion_to_pose(rot[None], motion[k, 3:][None] * span)[0]

@@ -430,6 +430,28 @@ def test_depth_hook(seq, tmp_path):
         assert (tmp_path / "out3" / rel).read_bytes()[:8] == PNG
 
 
+def test_depth_of_no_motion_depth_windows_is_scored_alone(seq, tmp_path):
+    """The stereo solver's ``no_motion_depth`` windows: their depth is scored, their flow and motion not."""
+    k = 16
+    depth = np.full((k, H, W), 5.5, np.float32)
+    depth[3:6] = 7.0  # the no-motion windows' depth: 2 m off
+    status = ["ok"] * k
+    status[3:6] = ["no_motion_depth"] * 3
+    status[6] = "no_motion"  # no depth of its own: not scored (its depth would be 9 m off)
+    depth[6] = 14.0
+    with MvsecData(seq["data"]) as d:
+        w, v = body_velocities(d.frame_windows(1))
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V, status=status,
+                     extras={"depth_m": depth, "angular_velocity_rad_per_s": w, "linear_velocity": v})
+    m = run(seq, pred, tmp_path / "out")
+    # 12 ok windows 0.5 m off, 3 no-motion-depth windows 2 m off: the per-frame mean of 15 frames
+    assert m["depth"]["10"] == pytest.approx((12 * 0.5 + 3 * 2.0) / 15)
+    assert m["depth_details"]["n_depth_only_windows"] == 3
+    assert m["egomotion"]["n_windows"] == 12
+    assert m["sequence_metrics"]["n_windows"] == 12
+    assert m["sequence_metrics"]["status_counts"]["pred_not_ok"] == 4
+
+
 def test_sequence_names():
     assert sequence_name_from_path("/a/outdoor_day1_data.hdf5") == "outdoor_day1"
     assert sequence_name_from_path("indoor_flying1_gt.hdf5") == "indoor_flying1"

@@ -15,8 +15,8 @@ def small_stereo_sequence(folder, duration_s: float = 0.3, seed: int = 1) -> dic
 
 def depth_teacher_file(paths: dict, folder, num_events: int, seed: int = 0, flagged=(1,)):
     """``(teacher file, the monocular file it was made from, inverse depth (K, H, W))``: ``cmax solve DATA
-    --method stereo-egomotion --window-events num_events`` of the small sequence (which barely moves: every
-    window is flagged and the file holds the monocular depth), rewritten with a known metric
+    --method stereo-egomotion --stereo-depth scale --window-events num_events`` of the small sequence (which
+    barely moves: every window is flagged and the file holds the monocular depth), rewritten with a known metric
     ``inverse_depth`` (uniform 0.02-0.5 1/m, NaN at one pixel of window 0), a known seeded motion
     (``angular_velocity_rad_per_s`` normal, 0.3 rad/s; ``linear_velocity`` normal, 3 m/s) and windows
     ``flagged`` set to ``no_motion``, the others ``ok``."""
@@ -30,8 +30,11 @@ def depth_teacher_file(paths: dict, folder, num_events: int, seed: int = 0, flag
 
     folder = Path(folder)
     solved = folder / "solved.h5"
+    # --stereo-depth scale: its no_motion windows keep the monocular relative depth (matching would give
+    # them metric depth, status no_motion_depth)
     assert main(["solve", str(paths["data"]), "--method", "stereo-egomotion", "--window-events", str(num_events),
-                 "--calib", str(paths["calib_dir"]), "--out", str(solved), "--no-progress"]) == 0
+                 "--calib", str(paths["calib_dir"]), "--out", str(solved), "--no-progress",
+                 "--stereo-depth", "scale"]) == 0
     r = read_result(solved)
     k = len(r)
     rho = np.random.default_rng(seed).uniform(0.02, 0.5, (k, *r.sensor_size)).astype(np.float32)

@@ -198,4 +198,15 @@ def test_pose_teacher_is_the_solvers_motion_over_the_sample_span(seq, tmp_path):
         np.testing.assert_allclose(rotation_matrix_to_rotvec(r_rel)[0] / span, w[i], rtol=1e-4, atol=1e-5)
         np.testing.assert_allclose(t_rel[0] / span, v[i], rtol=1e-4, atol=1e-5)
     assert collate_stereo_windows([ds[0], ds[2]])["teacher_pose"].shape == (2, 6)
+    # a window the camera barely moves in, with the stereo solver's matched depth: a depth teacher, no pose
+    import dataclasses
+
+    from cmax.result_file import write_result
+    status = list(r.status)
+    status[2] = "no_motion_depth"
+    static = write_result(tmp_path / "static.h5", dataclasses.replace(read_result(teacher), status=tuple(status)))
+    s = _dataset(seq, random_crop=True, random_start=True, teacher_files=[static])[2]
+    assert np.isnan(s["teacher_pose"].numpy()).all()
+    np.testing.assert_allclose(s["teacher_disparity"].numpy(), ds[2]["teacher_disparity"].numpy())
+    assert np.isfinite(s["teacher_disparity"].numpy()).all()
     assert "teacher_pose" not in collate_stereo_windows([_dataset(seq)[0]])

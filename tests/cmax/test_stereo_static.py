@@ -1,0 +1,47 @@
+"""Stereo depth of windows the monocular solve calls ``no_motion``: matching needs no motion."""
+
+import numpy as np
+import pytest
+
+from cmax.camera import PinholeCamera
+from cmax.motion_models import rigid_flow_dense
+from cmax.stereo import NO_MOTION_DEPTH, StereoEgomotionSolver
+from tests.cmax.test_egomotion import CAM, SHAPE, _field_window
+
+RIGHT = PinholeCamera(CAM.fx, CAM.fy, CAM.cx, CAM.cy, SHAPE, baseline_m=1.0)
+YY, XX = np.mgrid[0:SHAPE[0], 0:SHAPE[1]]
+BOX = (abs(XX - 120) < 50) & (abs(YY - 90) < 40)
+RHO = np.where(BOX, 0.12, 0.03)  # 1/m: disparities 24 and 6 px
+
+
+def _barely_moving(seed=4):
+    """A pair drifting sideways by 0.02 m in the window (at most 0.48 px of flow, on the box): measured,
+    the monocular solve finds no 2 % loss decrease (``no_motion``) on about 12,000 events."""
+    flow = rigid_flow_dense(CAM, np.zeros(3), np.array([0.02, 0.0, 0.0]), RHO)
+    left = _field_window(flow, seed=seed, contrast=0.05)
+    right = _field_window(flow, seed=seed, contrast=0.05, shift_x=CAM.fx * 1.0 * RHO)
+    return left, right
+
+
+def test_no_motion_windows_get_matched_depth():
+    left, right = _barely_moving()
+    r = StereoEgomotionSolver(CAM, RIGHT, right).solve(left, 0.0, 1.0)
+    assert r.status == NO_MOTION_DEPTH and r.metric
+    assert np.all(r.angular_velocity_rad_per_s == 0) and np.all(r.linear_velocity == 0)
+    assert np.all(r.flow_px_per_s == 0) and r.loss_after == r.loss_before
+    # measured 2026-12-13: box 0.1199, wall 0.0298 1/m, 92 % of the event pixels matched
+    assert np.median(r.inverse_depth[BOX]) == pytest.approx(0.12, rel=0.02)
+    assert np.median(r.inverse_depth[:, :30]) == pytest.approx(0.03, rel=0.02)
+    extras = r.extra_arrays()
+    assert "inverse_depth" in extras and "relative_inverse_depth" not in extras
+    assert extras["stereo_matched_fraction"] > 0.8
+    # the monocular flag without depth: turned off, with the "scale" method (it needs the monocular
+    # depth), with an empty right window, with a right window that does not match
+    for solver, events in ((StereoEgomotionSolver(CAM, RIGHT, right, static_depth=False), right),
+                           (StereoEgomotionSolver(CAM, RIGHT, right, depth_method="scale"), right),
+                           (StereoEgomotionSolver(CAM, RIGHT, right), right.slice_index(0, 0)),
+                           (StereoEgomotionSolver(CAM, RIGHT, right), _barely_moving(seed=9)[1])):
+        flagged = solver.solve(left, 0.0, 1.0, right_events=events)
+        assert flagged.status == "no_motion" and not flagged.metric
+        assert "inverse_depth" not in flagged.extra_arrays()
+    assert StereoEgomotionSolver(CAM, RIGHT, right, static_depth=False).settings()["static_depth"] is False
