@@ -3,6 +3,7 @@
 Usage::
 
     python benchmarks/pose_loss_floor.py DATA.hdf5 GT.hdf5 CALIB [--dt 1] [--step 4] [--min-events 1000]
+                                         [--right-weight 0] [--objective timestamp|variance|gradient]
 
 For every ``step``-th window of ``dt`` frames (left camera), the stereo solver's motion refinement
 (:meth:`cmax.stereo.StereoEgomotionSolver.refine_with_depth`: L-BFGS-B over ``w`` and ``v`` on the timestamp
@@ -17,7 +18,11 @@ loss, the depth held fixed) runs with the GT depth (the frame nearest the window
 It prints the mean and median ARPE (deg) of both, and that of the mean direction itself (what the
 constant baseline scores). A method whose direction comes from this loss (the classical solvers, the
 egodepth network trained on it) cannot be expected to do better than the first figure, whatever its
-depth or start. An accuracy tool, not a speed benchmark: nothing is timed.
+depth or start. ``--objective variance|gradient`` minimises another contrast objective instead, the
+negative variance or mean squared gradient of the image of warped events at the window's middle
+(:mod:`cmax.objectives`; L-BFGS-B over the same six parameters, 30,000 events, left window only), to
+tell a floor of the timestamp loss from one of the data. An accuracy tool, not a speed benchmark:
+nothing is timed.
 """
 
 from __future__ import annotations
@@ -25,24 +30,53 @@ from __future__ import annotations
 import argparse
 
 import numpy as np
+from scipy.optimize import minimize
 
+from cmax.loss_kernels import sample
 from cmax.mvsec import MvsecData
-from cmax.stereo import StereoEgomotionSolver
+from cmax.objectives import iwe_gradient_magnitude_loss, iwe_variance_loss
+from cmax.stereo import StereoEgomotionSolver, rigid_linear_bases
 from eval.metrics import arpe_deg, pose_at, relative_pose
 from eval.mvsec_gt import MvsecGT
 from learned.egodepth_geometry import rotation_matrix_to_rotvec
 from learned.train_egodepth import load_stereo_cameras
 
-__all__ = ["main", "pose_loss_floor"]
+__all__ = ["OBJECTIVES", "main", "pose_loss_floor"]
+
+#: The objectives the floor can be measured for (module docstring).
+OBJECTIVES = ("timestamp", "variance", "gradient")
+
+
+def _contrast_refine(objective: str, camera, ev, t0: float, t1: float, rho: np.ndarray, w, v,
+                     max_events: int = 30000):
+    """``(w, v)`` (per second) minimising the IWE contrast ``objective`` of the window at the middle time,
+    with the inverse depth ``rho`` fixed, from ``(w, v)`` (L-BFGS-B, 100 iterations)."""
+    loss = {"variance": iwe_variance_loss, "gradient": iwe_gradient_magnitude_loss}[objective]
+    dur = t1 - t0
+    stride = max(1, int(np.ceil(len(ev) / max_events)))
+    x, y = ev.x[::stride].astype(np.float64), ev.y[::stride].astype(np.float64)
+    tau = (ev.t[::stride] - t0) / dur
+    wu, wv = rigid_linear_bases(camera, x, y, sample(rho, x, y))
+
+    def fun(theta):
+        value, gu, gv = loss(x, y, tau, wu @ theta, wv @ theta, camera.sensor_size, tau_ref=0.5)
+        return value, wu.T @ gu + wv.T @ gv
+
+    res = minimize(fun, np.concatenate([w, v]) * dur, jac=True, method="L-BFGS-B", options={"maxiter": 100})
+    return res.x[:3] / dur, res.x[3:] / dur
 
 
 def pose_loss_floor(data_path, gt_path, calib, dt: int = 1, step: int = 4, min_events: int = 1000,
-                    right_weight: float = 0.0) -> dict:
+                    right_weight: float = 0.0, objective: str = "timestamp") -> dict:
     """Per-window ARPE (deg) of the loss minimum from the GT motion (``from_gt``), from the mean direction
     (``from_mean``), and of the mean direction itself (``mean_direction``), over the windows with at least
     ``min_events`` events and GT translation (module docstring); ``at_start``: windows whose GT start
     the refinement could not improve. ``right_weight`` > 0: the right window's loss is added with that
-    weight (``StereoEgomotionSolver(refine_right_weight=...)``), at the right camera's view of the GT depth."""
+    weight (``StereoEgomotionSolver(refine_right_weight=...)``), at the right camera's view of the GT depth.
+    ``objective``: one of :data:`OBJECTIVES` (module docstring; the contrast objectives ignore
+    ``right_weight``)."""
+    if objective not in OBJECTIVES:
+        raise ValueError(f"unknown objective {objective!r}; use one of {OBJECTIVES}")
     left, right, _ = load_stereo_cameras(calib)
     data = MvsecData(data_path, "left").open()
     right_data = MvsecData(data_path, "right", tuple(data.sensor_size))
@@ -71,11 +105,17 @@ def pose_loss_floor(data_path, gt_path, calib, dt: int = 1, step: int = 4, min_e
             dur = t1 - t0
             t_gt = rel[:3, 3]
             w = rotation_matrix_to_rotvec(rel[:3, :3][None])[0] / dur
+            v_mean = mean_dir * np.linalg.norm(t_gt) / dur
+            if objective != "timestamp":
+                from_gt.append(arpe_deg(_contrast_refine(objective, left, ev, t0, t1, rho, w, t_gt / dur)[1], t_gt))
+                from_mean.append(arpe_deg(_contrast_refine(objective, left, ev, t0, t1, rho, np.zeros(3), v_mean)[1],
+                                          t_gt))
+                baseline.append(arpe_deg(mean_dir, t_gt))
+                continue
             out = solver.refine_with_depth(ev, t0, t1, rho, w, t_gt / dur, right_events=rev)
             at_start += out is None
             from_gt.append(0.0 if out is None else arpe_deg(out[1], t_gt))
-            out = solver.refine_with_depth(ev, t0, t1, rho, np.zeros(3), mean_dir * np.linalg.norm(t_gt) / dur,
-                                           right_events=rev)
+            out = solver.refine_with_depth(ev, t0, t1, rho, np.zeros(3), v_mean, right_events=rev)
             from_mean.append(arpe_deg(mean_dir, t_gt) if out is None else arpe_deg(out[1], t_gt))
             baseline.append(arpe_deg(mean_dir, t_gt))
         return {"from_gt": np.array(from_gt), "from_mean": np.array(from_mean), "mean_direction": np.array(baseline),
@@ -96,10 +136,12 @@ def main(argv=None) -> int:
     ap.add_argument("--min-events", type=int, default=1000, help="windows with fewer events are skipped")
     ap.add_argument("--right-weight", type=float, default=0.0,
                     help="add the right window's loss with this weight (default 0: the left window only)")
+    ap.add_argument("--objective", choices=OBJECTIVES, default="timestamp",
+                    help="the objective whose minimum is measured (default: the timestamp loss)")
     args = ap.parse_args(argv)
     try:
         r = pose_loss_floor(args.data, args.gt, args.calib, args.dt, args.step, args.min_events,
-                            args.right_weight)
+                            args.right_weight, args.objective)
     except ValueError as exc:
         raise SystemExit(f"pose_loss_floor: {exc}") from exc
     print(f"{r['windows']} windows (dt = {args.dt}, every {args.step}th); ARPE deg, mean / median:")

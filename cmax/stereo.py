@@ -77,7 +77,10 @@ compares the left window's loss. Same cases, ARPE left only -> both windows: ind
 (mean of the six 16.5 -> 14.2 deg; ARRE driving 0.0023 -> 0.0015 / 0.0016 -> 0.0014 rad, indoor dt = 1
 seed 2 0.0013 -> 0.0010, the others within 0.0001; flow AEE lower in five, driving 0.668 -> 0.609 /
 0.557 -> 0.526 px); s23: 14.7 -> 12.5 deg, AEE 0.578 -> 0.520 px; s24 13.9 deg either way. About
-0.5 s more per window (indoor dt = 4, seed 1: 1.75 -> 2.22 s, alternating runs alone on 2 cores).
+0.5 s more per window (indoor dt = 4, seed 1: 1.75 -> 2.22 s, alternating runs alone on 2 cores), and
+about 1.2 s on the demo's 60,000-85,000-event driving dt = 4 windows (2.63 -> 3.88 s, median): each
+refinement evaluation costs two windows. A cheaper variant, left-only refinements and one joint polish of
+the best, gave most of the gain (mean ARPE 14.7 deg, 3.16 s there; ``benchmarks/README.md``).
 With the GT depth and the GT start (``benchmarks/pose_loss_floor.py --right-weight 1``) the loss's own
 minimum barely moves (indoor dt = 4, seed 2: 3.60 -> 3.51 deg; s23 4.03 -> 3.89 deg): twice the events
 do not lower that floor, so it is a bias of the objective, not noise.

@@ -17,7 +17,8 @@ entry. Errors from bad input print one line ``cmax: error: ...`` and exit with s
 ``--flicker-filter [--flicker-hz HZ]`` drops flickering pixels' events first (:mod:`cmax.flicker`);
 ``--rigid-init flow|sweep`` picks the start of the 6-DoF solve (:class:`cmax.egomotion.EgomotionConfig`);
 ``--stereo-depth matching|scale`` how stereo-egomotion makes depth and speed metric (:mod:`cmax.stereo`);
-``--stereo-right-weight W`` the right window's weight in its motion refinement (default 1; 0: left only).
+``--stereo-right-weight W`` the right window's weight in its motion refinement (default 1; 0: left only);
+``--no-static-depth`` leaves its windows without motion without depth (default: ``no_motion_depth``).
 
 ``cmax evaluate --data D --gt G --pred RESULT.h5 --dt 1|4 [--protocol evflownet|standard] --out DIR``
 scores a result file against MVSEC ground truth (:func:`eval.evaluate.evaluate_flow`): writes
@@ -118,6 +119,9 @@ def _add_solve(p: argparse.ArgumentParser) -> None:
     p.add_argument("--stereo-right-weight", type=float, default=None, metavar="W",
                    help="stereo-egomotion (matching): weight of the right window's timestamp loss in the motion "
                         "refinement on the matched depth (default 1: both cameras alike; 0: the left window only)")
+    p.add_argument("--no-static-depth", action="store_true",
+                   help="stereo-egomotion (matching): leave the windows without motion (no_motion) without depth "
+                        "(default: the matched depth of their unwarped events, status no_motion_depth)")
 
 
 #: ``cmax solve --method`` choices.
@@ -164,6 +168,8 @@ def _egomotion_solver(args, source):
             right_cam = PinholeCamera.from_calibration(stereo.right)
             right = MvsecData(source.path, "right", tuple(source.sensor_size))
             extra = {} if args.stereo_right_weight is None else {"refine_right_weight": args.stereo_right_weight}
+            if args.no_static_depth:
+                extra["static_depth"] = False
             solver = StereoEgomotionSolver(cam, right_cam, right, config, depth_method=args.stereo_depth, **extra)
             attrs["stereo"] = solver.settings()
             attrs["linear_velocity_unit"] = "m/s"
@@ -203,8 +209,10 @@ def _check_solve_args(args) -> None:
         raise CliError("--rigid-init applies to --method egomotion|stereo-egomotion")
     if args.stereo_depth != "matching" and args.method != "stereo-egomotion":
         raise CliError("--stereo-depth applies to --method stereo-egomotion")
-    if args.stereo_right_weight is not None and (args.method != "stereo-egomotion" or args.stereo_depth != "matching"):
-        raise CliError("--stereo-right-weight applies to --method stereo-egomotion --stereo-depth matching")
+    for given, flag in ((args.stereo_right_weight is not None, "--stereo-right-weight"),
+                        (args.no_static_depth, "--no-static-depth")):
+        if given and (args.method != "stereo-egomotion" or args.stereo_depth != "matching"):
+            raise CliError(f"{flag} applies to --method stereo-egomotion --stereo-depth matching")
     if args.stereo_right_weight is not None and not (math.isfinite(args.stereo_right_weight)
                                                      and args.stereo_right_weight >= 0):
         raise CliError(f"--stereo-right-weight must be a finite weight >= 0, got {args.stereo_right_weight}")

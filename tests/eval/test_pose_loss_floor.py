@@ -40,6 +40,21 @@ def test_floor_on_a_simulated_drive(seq, capsys):
         main([str(seq["data"]), str(seq["gt"]), str(seq["calib_dir"]), "--min-events", "10000000"])
 
 
+def test_floor_with_the_right_window_and_another_objective(seq):
+    base = pose_loss_floor(seq["data"], seq["gt"], seq["calib_dir"], dt=4, step=2, min_events=300)
+    both = pose_loss_floor(seq["data"], seq["gt"], seq["calib_dir"], dt=4, step=2, min_events=300,
+                           right_weight=1.0)
+    assert both["windows"] == base["windows"] and np.all(np.isfinite(both["from_gt"]))
+    assert not np.allclose(both["from_gt"], base["from_gt"])  # the right window's loss took part
+    var = pose_loss_floor(seq["data"], seq["gt"], seq["calib_dir"], dt=4, step=2, min_events=300,
+                          objective="variance")
+    assert var["windows"] == base["windows"] and np.all(np.isfinite(var["from_gt"]))
+    assert not np.allclose(var["from_gt"], base["from_gt"])
+    np.testing.assert_allclose(var["mean_direction"], base["mean_direction"])
+    with pytest.raises(ValueError, match="unknown objective"):
+        pose_loss_floor(seq["data"], seq["gt"], seq["calib_dir"], objective="contrast")
+
+
 def test_refine_with_depth_checks_its_depth(seq):
     stereo = read_camchain(find_camchain(seq["calib_dir"]))
     left, right = PinholeCamera.from_calibration(stereo.left), PinholeCamera.from_calibration(stereo.right)

@@ -71,9 +71,12 @@ def test_egomotion_and_stereo_write_velocities_and_depth(sim, tmp_path, capsys):
     assert res.attrs["stereo"]["refine_right_weight"] == 1.0
     left_only = tmp_path / "stereo_left_only.h5"
     rc, _, err = cli(capsys, "solve", sim["data"], "--out", left_only, "--method", "stereo-egomotion", "--calib",
-                     sim["calib_dir"], "--no-progress", "--frame-step", 12, "--stereo-right-weight", 0)
+                     sim["calib_dir"], "--no-progress", "--frame-step", 12, "--stereo-right-weight", 0,
+                     "--no-static-depth")
     assert rc == 0, err
-    assert read_result(left_only, load_flow=False).attrs["stereo"]["refine_right_weight"] == 0.0
+    settings = read_result(left_only, load_flow=False).attrs["stereo"]
+    assert settings["refine_right_weight"] == 0.0 and not settings["static_depth"]
+    assert res.attrs["stereo"]["static_depth"]
     # the previous method, by name; the matched depth differs from it
     old = tmp_path / "stereo_scale.h5"
     rc, _, err = cli(capsys, "solve", sim["data"], "--out", old, "--method", "stereo-egomotion", "--calib",
@@ -115,4 +118,7 @@ def test_bad_input(sim, tmp_path, capsys):
     rc, _, err = cli(capsys, "solve", sim["data"], "--out", out, "--method", "stereo-egomotion", "--calib",
                      sim["calib_dir"], "--stereo-right-weight", -1, "--no-progress")
     assert rc == 2 and "--stereo-right-weight must be a finite weight >= 0" in err
+    rc, _, err = cli(capsys, "solve", sim["data"], "--out", out, "--method", "stereo-egomotion", "--calib",
+                     sim["calib_dir"], "--stereo-depth", "scale", "--no-static-depth", "--no-progress")
+    assert rc == 2 and "--no-static-depth applies to --method stereo-egomotion --stereo-depth matching" in err
     assert not out.exists()
