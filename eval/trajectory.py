@@ -6,7 +6,10 @@ A result file (:mod:`cmax.result_file`) with ``angular_velocity_rad_per_s`` (K, 
 ``t = v (t1 - t0)`` (the convention of :mod:`eval.evaluate`). :func:`trajectory_from_result` chains the
 windows that follow each other (a window starting where the previous one ended, within ``tol_s``;
 overlapping windows are skipped; after a gap or a flagged window the chain restarts from the GT pose)
-from the GT pose at the first window's start:
+from the GT pose at the first window's start. A window the solver found no motion in (``no_motion``,
+``no_motion_depth``: :data:`STILL_STATUSES`) is a step of its own, the identity: the camera barely moved,
+which is an estimate, not a failure (restarting from the GT pose there would hand the estimate the
+truth):
 
 * ``scale="metric"``: translations as predicted (a metric method: stereo solver, the egodepth network);
 * ``scale="gt"``: each translation rescaled to the GT translation's length (a monocular method, whose
@@ -26,12 +29,16 @@ from pathlib import Path
 import numpy as np
 
 from cmax.result_file import read_result
+from cmax.stereo import NO_MOTION_DEPTH
 from eval.figures import FigureError, save_figure_png
 from eval.metrics import pose_at, relative_pose
 from eval.mvsec_gt import MvsecGT
 
-__all__ = ["compare_trajectories", "result_trajectories", "save_trajectories_figure",
+__all__ = ["STILL_STATUSES", "compare_trajectories", "result_trajectories", "save_trajectories_figure",
            "save_trajectory_comparison_figure", "trajectory_from_result"]
+
+#: Window statuses chained as the identity step (the solver found no motion; module docstring).
+STILL_STATUSES = ("no_motion", NO_MOTION_DEPTH)
 
 _SCALES = ("metric", "gt")
 
@@ -68,7 +75,9 @@ def trajectory_from_result(result_path: str | os.PathLike, gt_path: str | os.Pat
     last_t1, T_est = None, None
     for k in range(len(res)):
         t0, t1 = float(res.t0_s[k]), float(res.t1_s[k])
-        ok = res.status[k] == "ok" and np.all(np.isfinite(w_all[k])) and np.all(np.isfinite(v_all[k]))
+        still = res.status[k] in STILL_STATUSES
+        w_k, v_k = (np.zeros(3), np.zeros(3)) if still else (w_all[k], v_all[k])
+        ok = (still or res.status[k] == "ok") and np.all(np.isfinite(w_k)) and np.all(np.isfinite(v_k))
         if not (ok and pts[0] <= t0 and t1 <= pts[-1]):
             last_t1 = None  # the chain restarts after this window
             continue
@@ -81,8 +90,8 @@ def trajectory_from_result(result_path: str | os.PathLike, gt_path: str | os.Pat
             est_xyz.append(T_est[:3, 3].copy())
             ts.append(t0)
         step = np.eye(4)
-        step[:3, :3] = _rotvec_to_matrix(w_all[k] * (t1 - t0))
-        t = v_all[k] * (t1 - t0)
+        step[:3, :3] = _rotvec_to_matrix(w_k * (t1 - t0))
+        t = v_k * (t1 - t0)
         if scale == "gt":
             n = np.linalg.norm(t)
             t = t / n * np.linalg.norm(relative_pose(T0, T1)[:3, 3]) if n > 0 else np.zeros(3)

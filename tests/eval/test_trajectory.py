@@ -1,6 +1,6 @@
 """eval.trajectory: chaining window poses reproduces the GT trajectory from GT velocities (metric, and GT
-scale from a wrongly scaled translation), restarts after a flagged window, and the comparison figure
-(GT, classical, network) is written."""
+scale from a wrongly scaled translation), restarts after a flagged window, steps by the identity over a
+window without motion, and the comparison figure (GT, classical, network) is written."""
 
 from __future__ import annotations
 
@@ -23,7 +23,8 @@ def seq(tmp_path_factory):
     return small_stereo_sequence(tmp_path_factory.mktemp("sim"))
 
 
-def _gt_result(seq, path, v_scale=1.0, flag=(), w_noise=0.0, keys=("angular_velocity_rad_per_s", "linear_velocity")):
+def _gt_result(seq, path, v_scale=1.0, flag=(), w_noise=0.0, keys=("angular_velocity_rad_per_s", "linear_velocity"),
+               flag_status="error: test"):
     with MvsecData(seq["data"], "left") as d:
         windows, size = d.frame_windows(1), d.sensor_size
     gt = MvsecGT(seq["gt"])
@@ -36,7 +37,7 @@ def _gt_result(seq, path, v_scale=1.0, flag=(), w_noise=0.0, keys=("angular_velo
             extras = {"angular_velocity_rad_per_s": Rotation.from_matrix(rel[:3, :3]).as_rotvec() / (t1 - t0)
                       + w_noise * rng.normal(size=3), "linear_velocity": v_scale * rel[:3, 3] / (t1 - t0)}
             w.write(k, WindowRecord(t0, t1, np.zeros((2, *size), np.float32), np.nan, np.nan, 0.0, 0, e1 - e0,
-                                    "error: test" if k in flag else "ok", e0, e1,
+                                    flag_status if k in flag else "ok", e0, e1,
                                     {key: extras[key] for key in keys}))
     return path
 
@@ -55,6 +56,14 @@ def test_gt_velocities_give_the_gt_trajectory(seq, tmp_path):
     assert len(t2) == len(ts)  # windows 0-2, then a restart point, then 4..
     restart = np.flatnonzero(np.isclose(t2, ts[4]))[0]
     np.testing.assert_allclose(e2[restart], g2[restart], atol=1e-12)
+    # a window without motion is the identity step: the chain goes on, without re-anchoring
+    for status in ("no_motion", "no_motion_depth"):
+        g3, e3, t3 = trajectory_from_result(_gt_result(seq, tmp_path / f"{status}.h5", flag=(3,), flag_status=status),
+                                            seq["gt"])
+        np.testing.assert_allclose(t3, ts)  # the same points: no restart point is added
+        k3 = np.flatnonzero(np.isclose(t3, ts[4]))[0]  # the end of window 3: where window 2 ended
+        np.testing.assert_allclose(e3[k3], e3[k3 - 1], atol=1e-12)
+        assert np.abs(e3[k3] - g3[k3]).max() > 1e-3  # the GT moved in window 3, the estimate did not
     with pytest.raises(ValueError, match=r"d.h5: linear_velocity: missing key"):
         trajectory_from_result(_gt_result(seq, tmp_path / "d.h5", keys=("angular_velocity_rad_per_s",)), seq["gt"])
     with pytest.raises(ValueError, match="scale must be one of"):
