@@ -7,9 +7,10 @@ A result file (:mod:`cmax.result_file`) with ``angular_velocity_rad_per_s`` (K, 
 windows that follow each other (a window starting where the previous one ended, within ``tol_s``;
 overlapping windows are skipped; after a gap or a flagged window the chain restarts from the GT pose)
 from the GT pose at the first window's start. A window the solver found no motion in (``no_motion``,
-``no_motion_depth``: :data:`STILL_STATUSES`) is a step of its own, the identity: the camera barely moved,
-which is an estimate, not a failure (restarting from the GT pose there would hand the estimate the
-truth):
+``no_motion_depth``: :data:`STILL_STATUSES`) is a step of its own, the identity: "no motion" is the
+solver's estimate there, right or wrong, and restarting from the GT pose would hand the chain the truth
+(on sparse windows the solver can miss real motion: three windows of the half-scale drive s23, 0.25 m
+each):
 
 * ``scale="metric"``: translations as predicted (a metric method: stereo solver, the egodepth network);
 * ``scale="gt"``: each translation rescaled to the GT translation's length (a monocular method, whose

@@ -21,8 +21,8 @@ Depth teacher (optional, ``teacher_files``: one result file of ``cmax solve DATA
 stereo-egomotion --window-events N --calib C`` per data file, no ground truth): each sample then also
 holds ``teacher_disparity`` (1, h, w) float32, the classical stereo solver's metric inverse depth of
 the sample's window (``inverse_depth``, 1/m) as left-camera disparity ``fx b rho`` in px over the crop,
-NaN where the solver gave none (a window it flagged, or no finite depth; a ``no_motion_depth`` window, which
-the camera barely moves in, has the matched depth all the same and gives it). Used by
+NaN where the solver gave none (a window it flagged, or no finite depth; a ``no_motion_depth`` window, in
+which the monocular solve found no motion, has the matched depth all the same and gives it). Used by
 :func:`learned.egodepth_loss.disparity_teacher_loss`. Where the teacher file also holds the solver's
 metric motion (``angular_velocity_rad_per_s``, ``linear_velocity`` [m/s], as every stereo solve writes),
 the sample holds ``teacher_pose`` (6,) float32 too: that motion over the sample's span ``t1 - t0`` in the
