@@ -35,6 +35,7 @@ def test_no_motion_windows_get_matched_depth():
     extras = r.extra_arrays()
     assert "inverse_depth" in extras and "relative_inverse_depth" not in extras
     assert extras["stereo_matched_fraction"] > 0.8
+    assert extras["stereo_motion_refined"] == 0  # no motion found from rest either
     # the monocular flag without depth: turned off, with the "scale" method (it needs the monocular
     # depth), with an empty right window, with a right window that does not match
     for solver, events in ((StereoEgomotionSolver(CAM, RIGHT, right, static_depth=False), right),
@@ -45,3 +46,29 @@ def test_no_motion_windows_get_matched_depth():
         assert flagged.status == "no_motion" and not flagged.metric
         assert "inverse_depth" not in flagged.extra_arrays()
     assert StereoEgomotionSolver(CAM, RIGHT, right, static_depth=False).settings()["static_depth"] is False
+
+
+def test_refinement_from_rest_finds_motion_the_monocular_solve_missed():
+    """A moving pair whose monocular solve is made to report ``no_motion`` (as it does on sparse windows):
+    the refinement on the matched depth from rest finds the motion, and the window is ``ok``."""
+    from dataclasses import replace
+
+    from tests.cmax.test_stereo_right_window import _pair
+
+    right_cam, w_true, v_true, rho, left, right = _pair()
+    solver = StereoEgomotionSolver(CAM, right_cam, right)
+    real = solver.mono.solve(left, 0.0, 1.0)
+    missed = replace(real, status="no_motion", angular_velocity_rad_per_s=np.zeros(3), linear_velocity=np.zeros(3),
+                     flow_px_per_s=np.zeros_like(real.flow_px_per_s), inverse_depth=np.zeros_like(real.inverse_depth),
+                     loss_after=real.loss_before)
+    solver.mono.solve = lambda events, t0, t1: missed
+    r = solver.solve(left, 0.0, 1.0)
+    assert r.status == "ok" and r.metric and r.extras["stereo_motion_refined"] == 1
+    v = r.linear_velocity
+    assert np.degrees(np.arccos(v @ v_true / (np.linalg.norm(v) * np.linalg.norm(v_true)))) < 6.0
+    assert np.linalg.norm(v) == pytest.approx(1.0, rel=0.15)
+    assert r.loss_after < missed.loss_before * 0.98 and np.any(r.flow_px_per_s)
+    # without the refinement: the depth only
+    plain = StereoEgomotionSolver(CAM, right_cam, right, refine_motion=False)
+    plain.mono.solve = lambda events, t0, t1: missed
+    assert plain.solve(left, 0.0, 1.0).status == NO_MOTION_DEPTH
