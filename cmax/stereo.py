@@ -442,9 +442,8 @@ class StereoEgomotionSolver:
             return replace(mono, extras={**mono.extras, **extras})
         out = replace(mono, inverse_depth=inverse_depth.astype(np.float32), metric=True, status=NO_MOTION_DEPTH)
         if self.refine_motion:
-            right_view = (right, self.right_inverse_depth(inverse_depth)) if self.refine_right_weight > 0 else None
             refined = self._refine_motion(events, t0_s, duration, inverse_depth, np.zeros(3), np.zeros(3),
-                                          search=True, right_view=right_view)
+                                          search=True, right=right)
             moved = refined is not None and refined[2] < mono.loss_before * (1.0 - self.config.min_improvement)
             extras["stereo_motion_refined"] = np.int64(moved)
             if moved:
@@ -473,9 +472,7 @@ class StereoEgomotionSolver:
         vel = mono.linear_velocity * speed
         flow_out, loss_after = mono.flow_px_per_s, mono.loss_after
         if self.refine_motion:
-            right_view = (right, self.right_inverse_depth(inverse_depth)) if self.refine_right_weight > 0 else None
-            refined = self._refine_motion(events, t0_s, duration, inverse_depth, omega, vel, search=True,
-                                          right_view=right_view)
+            refined = self._refine_motion(events, t0_s, duration, inverse_depth, omega, vel, search=True, right=right)
             if refined is not None and not refined[2] <= mono.loss_after * (1.0 + self.refine_max_loss_increase):
                 refined = None  # the matched depth explains the events clearly worse than the monocular one
             if refined is not None:
@@ -499,12 +496,10 @@ class StereoEgomotionSolver:
         rho = np.asarray(inverse_depth, dtype=np.float64)
         if rho.shape != tuple(self.left.sensor_size) or not np.all(np.isfinite(rho)):
             raise ValueError(f"inverse_depth must be finite and {tuple(self.left.sensor_size)}, got {rho.shape}")
-        right_view = None
-        if right_events is not None and self.refine_right_weight > 0:
+        if right_events is not None:
             self.right.check_sensor_size(right_events.sensor_size)
-            right_view = (right_events, self.right_inverse_depth(rho))
         return self._refine_motion(events, float(t0_s), float(t1_s) - float(t0_s), rho, omega, vel, search,
-                                   right_view)
+                                   right_events)
 
     def right_inverse_depth(self, inverse_depth: np.ndarray) -> np.ndarray:
         """The right camera's inverse depth (H, W; 1/m) of the left camera's dense ``inverse_depth``: each
@@ -588,19 +583,21 @@ class StereoEgomotionSolver:
         return kept
 
     def _refine_motion(self, events: Events, t0_s: float, duration: float, inverse_depth: np.ndarray, omega, vel,
-                       search: bool = False, right_view=None):
+                       search: bool = False, right: Events | None = None):
         """(w [rad/s], v [m/s], loss_after) minimising the timestamp loss with ``inverse_depth`` (1/m, dense)
         held fixed, from ``(omega, vel)`` (and, with ``search``, from the direction search's best starts too:
         the lowest of the refined minima wins); None where the start is already the lowest or the solve fails.
-        ``right_view``: (the right window's events, the right camera's inverse depth), whose loss is added
-        (:meth:`_rigid_objective`); ``loss_after`` is the left window's."""
+        ``right``: the right window's events, whose loss is added at the right camera's view of the depth
+        when ``refine_right_weight`` > 0 (:meth:`_rigid_objective`); ``loss_after`` is the left window's."""
         mono = self.mono
         win = mono._prepare(events, t0_s, t0_s + duration)
         if isinstance(win, str):
             return None
-        if right_view is not None:
-            rwin = mono._prepare(right_view[0], t0_s, t0_s + duration)
-            right_view = None if isinstance(rwin, str) else (rwin, np.asarray(right_view[1], np.float64))
+        right_view = None
+        if right is not None and self.refine_right_weight > 0:
+            rwin = mono._prepare(right, t0_s, t0_s + duration)
+            if not isinstance(rwin, str):
+                right_view = (rwin, self.right_inverse_depth(inverse_depth))
         fun, wu, wv, level = self._rigid_objective(win, inverse_depth, self.refine_max_events, right_view)
         # bounds: per parameter (the others at zero), 90 % of the events' flows within the canvas margin
         # (a bound from the largest flow would hold v to the nearest matched point: 0.1 m per window at

@@ -387,18 +387,14 @@ def _loss_fn(out_left, out_right, batch, config: EgoDepthConfig, step: int = 0) 
                          dither_seed=config.seed, stereo_resolution=config.stereo_resolution,
                          lambda_outside=config.lambda_outside, outside_margin_px=config.outside_margin_px,
                          eps=config.loss_eps, normalize=config.loss_normalize, backend=config.backend)
-    if config.teacher_weight > 0:  # logged every step, weighted while its weight lasts
-        w = teacher_weight_at(config, step)
-        lt = disparity_teacher_loss(out_left, batch)
-        terms["teacher"] = lt.detach()
-        terms["teacher_weight"] = torch.tensor(w)
-        if w > 0:
-            terms["loss"] = terms["loss"] + w * lt
-    if config.pose_teacher_weight > 0:  # the same schedule as the depth teacher's
-        w = teacher_weight_at(config, step, config.pose_teacher_weight)
-        lp = pose_teacher_loss(out_left, batch)
-        terms["pose_teacher"] = lp.detach()
-        terms["pose_teacher_weight"] = torch.tensor(w)
-        if w > 0:
-            terms["loss"] = terms["loss"] + w * lp
+    # the teacher terms: logged every step, weighted while their weight lasts (one schedule for both)
+    for name, weight, loss_of in (("teacher", config.teacher_weight, disparity_teacher_loss),
+                                  ("pose_teacher", config.pose_teacher_weight, pose_teacher_loss)):
+        if weight > 0:
+            w = teacher_weight_at(config, step, weight)
+            lt = loss_of(out_left, batch)
+            terms[name] = lt.detach()
+            terms[f"{name}_weight"] = torch.tensor(w)
+            if w > 0:
+                terms["loss"] = terms["loss"] + w * lt
     return terms
