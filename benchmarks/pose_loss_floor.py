@@ -4,6 +4,7 @@ Usage::
 
     python benchmarks/pose_loss_floor.py DATA.hdf5 GT.hdf5 CALIB [--dt 1] [--step 4] [--min-events 1000]
                                          [--right-weight 0] [--objective timestamp|variance|gradient]
+                                         [--eps 0.05]
 
 For every ``step``-th window of ``dt`` frames (left camera), the stereo solver's motion refinement
 (:meth:`cmax.stereo.StereoEgomotionSolver.refine_with_depth`: L-BFGS-B over ``w`` and ``v`` on the timestamp
@@ -21,8 +22,14 @@ egodepth network trained on it) cannot be expected to do better than the first f
 depth or start. ``--objective variance|gradient`` minimises another contrast objective instead, the
 negative variance or mean squared gradient of the image of warped events at the window's middle
 (:mod:`cmax.objectives`; L-BFGS-B over the same six parameters, 30,000 events, left window only), to
-tell a floor of the timestamp loss from one of the data. An accuracy tool, not a speed benchmark:
-nothing is timed.
+tell a floor of the timestamp loss from one of the data. ``--eps E``: the timestamp loss's ``eps``
+(``T = St / (S1 + eps)``; default the solvers' 0.05, :class:`cmax.egomotion.EgomotionConfig`). An accuracy
+tool, not a speed benchmark: nothing is timed.
+
+What ``--eps`` showed (2026-12-14, ``benchmarks/README.md``): the first figure falls with ``eps`` (indoor
+dt = 4, seed 2: 3.81 deg at 0.05, 2.21 at 0.01, 0.84 at 1e-4), but the second rises (4.39, 6.91, 63.9
+deg): with a small ``eps`` the loss is rough, and the refinement stops near wherever it starts. The
+first figure is then a measure of that roughness, not of the loss's bias; read the two together.
 """
 
 from __future__ import annotations
@@ -32,6 +39,7 @@ import argparse
 import numpy as np
 from scipy.optimize import minimize
 
+from cmax.egomotion import EgomotionConfig
 from cmax.loss_kernels import sample
 from cmax.mvsec import MvsecData
 from cmax.objectives import iwe_gradient_magnitude_loss, iwe_variance_loss
@@ -67,22 +75,25 @@ def _contrast_refine(objective: str, camera, ev, t0: float, t1: float, rho: np.n
 
 
 def pose_loss_floor(data_path, gt_path, calib, dt: int = 1, step: int = 4, min_events: int = 1000,
-                    right_weight: float = 0.0, objective: str = "timestamp") -> dict:
+                    right_weight: float = 0.0, objective: str = "timestamp", eps: float | None = None) -> dict:
     """Per-window ARPE (deg) of the loss minimum from the GT motion (``from_gt``), from the mean direction
     (``from_mean``), and of the mean direction itself (``mean_direction``), over the windows with at least
     ``min_events`` events and GT translation (module docstring); ``at_start``: windows whose GT start
     the refinement could not improve. ``right_weight`` > 0: the right window's loss is added with that
     weight (``StereoEgomotionSolver(refine_right_weight=...)``), at the right camera's view of the GT depth.
     ``objective``: one of :data:`OBJECTIVES` (module docstring; the contrast objectives ignore
-    ``right_weight``)."""
+    ``right_weight`` and ``eps``). ``eps``: the timestamp loss's (None: ``EgomotionConfig``'s default)."""
     if objective not in OBJECTIVES:
         raise ValueError(f"unknown objective {objective!r}; use one of {OBJECTIVES}")
+    if eps is not None and not eps > 0:
+        raise ValueError(f"eps must be > 0, got {eps}")
+    config = EgomotionConfig() if eps is None else EgomotionConfig(eps=float(eps))
     left, right, _ = load_stereo_cameras(calib)
     data = MvsecData(data_path, "left").open()
     right_data = MvsecData(data_path, "right", tuple(data.sensor_size))
     gt = MvsecGT(gt_path)
     try:
-        solver = StereoEgomotionSolver(left, right, right_data, refine_right_weight=right_weight)
+        solver = StereoEgomotionSolver(left, right, right_data, config=config, refine_right_weight=right_weight)
         pts, poses = gt.pose_ts, gt.poses()
         cases = []
         for t0, t1, e0, e1 in data.frame_windows(dt, step):
@@ -138,10 +149,12 @@ def main(argv=None) -> int:
                     help="add the right window's loss with this weight (default 0: the left window only)")
     ap.add_argument("--objective", choices=OBJECTIVES, default="timestamp",
                     help="the objective whose minimum is measured (default: the timestamp loss)")
+    ap.add_argument("--eps", type=float, default=None,
+                    help="the timestamp loss's eps (default: the solvers', 0.05); see the module docstring")
     args = ap.parse_args(argv)
     try:
         r = pose_loss_floor(args.data, args.gt, args.calib, args.dt, args.step, args.min_events,
-                            args.right_weight, args.objective)
+                            args.right_weight, args.objective, args.eps)
     except ValueError as exc:
         raise SystemExit(f"pose_loss_floor: {exc}") from exc
     print(f"{r['windows']} windows (dt = {args.dt}, every {args.step}th); ARPE deg, mean / median:")

@@ -262,12 +262,13 @@ def _ts_loss_kernel(x, y, tau, pol, u, v, tau_refs, height, width, eps, normaliz
 
 @njit(cache=True, error_model="numpy")
 def _linear_field_loss_kernel(x, y, tau, pol, iu, wu, iv, wv, v_offset, theta, tau_refs, height, width, eps,
-                              normalize, s1, st, touched, u, v, gu, gv, losses, counts, grad):
+                              normalize, s1, st, touched, u, v, gu, gv, losses, counts, grad, want_grad=True):
     """The timestamp loss of a field linear in parameters ``theta`` (K,), with ``dL/dtheta``, in one call.
 
     Per event ``u_i = sum_j wu[i, j] theta[iu[i, j]]``, ``v_i = sum_j wv[i, j] theta[iv[i, j] + v_offset]``; the loss
     and ``dL/du, dL/dv`` are :func:`_ts_loss_kernel`'s (``u, v, gu, gv`` are (N,) scratch, overwritten);
     ``grad`` (K,) receives the chain rule ``sum_i wu[i, j] dL/du_i`` (+ the same for v) at ``iu[i, j]``.
+    ``want_grad`` False: the loss only (the gradient pass and the chain rule skipped; ``grad`` untouched).
     """
     n = x.shape[0]
     ku = iu.shape[1]
@@ -305,8 +306,10 @@ def _linear_field_loss_kernel(x, y, tau, pol, iu, wu, iv, wv, v_offset, theta, t
                 b += wv[i, j] * theta[iv[i, j] + v_offset]
             u[i] = a
             v[i] = b
-    total = _ts_loss_kernel(x, y, tau, pol, u, v, tau_refs, height, width, eps, normalize, True, s1, st,
+    total = _ts_loss_kernel(x, y, tau, pol, u, v, tau_refs, height, width, eps, normalize, want_grad, s1, st,
                             touched, gu, gv, losses, counts)
+    if not want_grad:
+        return total
     for k in range(grad.shape[0]):
         grad[k] = 0.0
     if one_row:
@@ -589,7 +592,7 @@ class TimestampLoss:
             total += float(value)
         return total
 
-    def linear_field(self, x, y, tau, pol, iu, wu, iv, wv, theta, v_offset: int = 0):
+    def linear_field(self, x, y, tau, pol, iu, wu, iv, wv, theta, v_offset: int = 0, grad: bool = True):
         """Loss and ``dL/dtheta`` (K,) of the per-event flow ``u_i = sum_j wu[i, j] theta[iu[i, j]]``,
         ``v_i = sum_j wv[i, j] theta[iv[i, j] + v_offset]`` (a motion model linear in its parameters: a
         patch grid, a rotation), fused into one kernel call: the same loss and gradient as
@@ -598,17 +601,21 @@ class TimestampLoss:
         ``x, y, tau`` float64 (N,), ``pol`` int64 (N,); ``iu, iv`` int64 (N, Ku), (N, Kv) indices into
         ``theta`` (unchecked), or (1, Ku), (1, Kv): one row for every event (a global model: faster);
         ``wu, wv`` float64 (N, Ku), (N, Kv); ``theta`` float64 (K,). A patch grid
-        passes the same (idx, wts) for u and v with ``v_offset`` = the number of patches.
+        passes the same (idx, wts) for u and v with ``v_offset`` = the number of patches. ``grad`` False:
+        the loss alone (the same value, without the gradient pass: about 0.75 of the cost on 7,500
+        events spread over a 442 x 356 canvas).
         """
         n = x.shape[0]
         self._prepare(n)
         theta = np.ascontiguousarray(theta, dtype=np.float64)
-        grad = np.empty(theta.shape[0])
-        u, v, gu, gv = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+        out = np.empty(theta.shape[0])
+        u, v = np.empty(n), np.empty(n)
+        gu, gv = (np.empty(n), np.empty(n)) if grad else (np.empty(0), np.empty(0))
         loss = _linear_field_loss_kernel(x, y, tau, pol, iu, wu, iv, wv, int(v_offset), theta, self.tau_refs,
                                          self.height, self.width, self.eps, self._mode, self._s1, self._st,
-                                         self._touched, u, v, gu, gv, self.last_losses, self.last_counts, grad)
-        return loss, grad
+                                         self._touched, u, v, gu, gv, self.last_losses, self.last_counts, out,
+                                         bool(grad))
+        return (loss, out) if grad else loss
 
 
 def timestamp_loss(x, y, tau, pol, u, v, shape: tuple[int, int], tau_refs=(0.0, 1.0), eps: float = 1e-9,

@@ -529,7 +529,7 @@ class StereoEgomotionSolver:
         (the right window, prepared, and its inverse depth): ``refine_right_weight`` times the right
         window's loss is added. The right camera, at ``B = (b, 0, 0)`` in the left camera's frame, moves
         with ``w`` and ``v + w x B``, so its flow is linear in ``theta`` too. ``wu``, ``wv`` and ``level``
-        are the left window's."""
+        are the left window's. ``fun(theta, grad=False)`` gives the value alone (about 0.75 of the cost)."""
         def terms(camera, win, rho_map, baseline_m):
             level, xs, ys = self.mono._level(win, None, 1.0, max_events)
             wu, wv = rigid_linear_bases(camera, xs, ys, sample(rho_map, xs, ys), baseline_m)
@@ -542,7 +542,14 @@ class StereoEgomotionSolver:
             ridx = np.ascontiguousarray(np.broadcast_to(np.arange(6), rwu.shape))
             weight = self.refine_right_weight
 
-        def fun(theta):
+        def fun(theta, grad=True):
+            if not grad:  # the value alone (the direction search's scores)
+                value = level.loss.linear_field(level.x, level.y, level.tau, level.pol, idx, wu, idx, wv, theta,
+                                                grad=False) / level.z
+                if right_view is not None:
+                    value += weight * rlevel.loss.linear_field(rlevel.x, rlevel.y, rlevel.tau, rlevel.pol, ridx,
+                                                               rwu, ridx, rwv, theta, grad=False) / rlevel.z
+                return value
             value, grad = level.loss.linear_field(level.x, level.y, level.tau, level.pol, idx, wu, idx, wv, theta)
             value, grad = value / level.z, grad / level.z
             if right_view is not None:
@@ -573,7 +580,7 @@ class StereoEgomotionSolver:
                 for w0 in rotations:
                     theta = np.clip(np.concatenate([w0, d * (px / m)]), lo, -lo)
                     cands.append(theta)
-                    scores.append(fun(theta)[0])
+                    scores.append(fun(theta, grad=False))
         kept: list[np.ndarray] = []
         for j in np.argsort(scores, kind="stable"):
             if all(_angle_deg(cands[j][3:], k[3:]) > self.refine_search_separation_deg for k in kept):

@@ -133,40 +133,123 @@ def ncc_cost_volume(left, right, max_disparity: int, radius: int) -> np.ndarray:
     return out
 
 
-def _best(cost: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per pixel of a (D, H, W) correlation volume: the sub-pixel best disparity (parabola through the
-    best integer disparity and its neighbours), its correlation, and whether the best is an interior
-    disparity."""
-    nd = cost.shape[0]
-    j = np.argmax(cost, axis=0)
-    peak = np.take_along_axis(cost, j[None], 0)[0]
-    lo = np.take_along_axis(cost, np.clip(j - 1, 0, nd - 1)[None], 0)[0]
-    hi = np.take_along_axis(cost, np.clip(j + 1, 0, nd - 1)[None], 0)[0]
-    inner = (j > 0) & (j < nd - 1)
-    curv = lo - 2.0 * peak + hi
-    with np.errstate(divide="ignore", invalid="ignore"):
-        offset = np.where(inner & (curv < 0), 0.5 * (lo - hi) / np.where(curv < 0, curv, -1.0), 0.0)
-    return j + np.clip(offset, -0.5, 0.5), peak, inner
+@njit(cache=True)
+def _best_kernel(cost, right_view, disparity, peak, inner):
+    """Per pixel of a (D, H, W) correlation volume: the first best integer disparity, refined by the
+    parabola through it and its neighbours (clipped to +-0.5 px; none at either end of the range or where
+    the three costs are not a peak), its correlation and whether it is interior. ``right_view``: the same
+    of the volume seen from the right image, ``cost[d, y, x' + d]`` (-1 where ``x' + d`` leaves it), read
+    in place instead of built."""
+    nd, h, w = cost.shape
+    for y in range(h):
+        for x in range(w):
+            j = 0
+            best = -np.inf
+            for d in range(nd):
+                xd = x + d if right_view else x
+                c = cost[d, y, xd] if xd < w else -1.0
+                if c > best:  # the first maximum, as numpy's argmax
+                    best = c
+                    j = d
+            jl = max(j - 1, 0)
+            jh = min(j + 1, nd - 1)
+            xl = x + jl if right_view else x
+            xh = x + jh if right_view else x
+            lo = cost[jl, y, xl] if xl < w else -1.0
+            hi = cost[jh, y, xh] if xh < w else -1.0
+            interior = 0 < j < nd - 1
+            curv = lo - 2.0 * best + hi
+            offset = 0.5 * (lo - hi) / curv if (interior and curv < 0) else 0.0
+            disparity[y, x] = j + min(max(offset, -0.5), 0.5)
+            peak[y, x] = best
+            inner[y, x] = interior
 
 
-def _right_view(cost: np.ndarray) -> np.ndarray:
-    """The cost volume seen from the right image: ``out[d, y, x'] = cost[d, y, x' + d]`` (-1 where
-    ``x' + d`` leaves the image)."""
-    nd, _, w = cost.shape
-    out = np.full_like(cost, -1.0)
+def _best(cost: np.ndarray, right_view: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per pixel of a (D, H, W) correlation volume (``right_view``: of the volume seen from the right
+    image, ``out[d, y, x'] = cost[d, y, x' + d]``, -1 where ``x' + d`` leaves the image): the sub-pixel
+    best disparity (parabola through the best integer disparity and its neighbours), its correlation,
+    and whether the best is an interior disparity. One compiled pass (numpy's ``argmax`` over the
+    disparity axis and the gathers took about 0.13 s of a 0.68 s match on a 346 x 260 pair)."""
+    cost = np.ascontiguousarray(cost, dtype=np.float64)
+    shape = cost.shape[1:]
+    disparity, peak, inner = np.empty(shape), np.empty(shape), np.empty(shape, np.bool_)
+    _best_kernel(cost, bool(right_view), disparity, peak, inner)
+    return disparity, peak, inner
+
+
+@njit(cache=True)
+def _running_max_rows(src, k, out):
+    """Maximum over the ``2k + 1`` rows around each row (clipped to the volume) of a (D, H, W) volume, by the
+    van Herk / Gil-Werman block prefix and suffix maxima (three comparisons per element whatever ``k``)."""
+    nd, h, w = src.shape
+    s = 2 * k + 1
+    n = h + 2 * k
+    pad = np.full((n, w), -np.inf)  # -inf outside the volume: the window is clipped
+    g = np.empty((n, w))
+    hh = np.empty((n, w))
     for d in range(nd):
-        out[d, :, : w - d] = cost[d, :, d:]
+        pad[k:k + h] = src[d]
+        for p in range(n):
+            if p % s == 0:
+                g[p] = pad[p]
+            else:
+                for c in range(w):
+                    g[p, c] = max(g[p - 1, c], pad[p, c])
+        for p in range(n - 1, -1, -1):
+            if (p + 1) % s == 0 or p == n - 1:
+                hh[p] = pad[p]
+            else:
+                for c in range(w):
+                    hh[p, c] = max(hh[p + 1, c], pad[p, c])
+        for i in range(h):
+            for c in range(w):
+                out[d, i, c] = max(hh[i, c], g[i + 2 * k, c])
+
+
+@njit(cache=True)
+def _running_max_cols(src, k, out):
+    """The same along the columns of each row."""
+    nd, h, w = src.shape
+    s = 2 * k + 1
+    n = w + 2 * k
+    pad = np.full(n, -np.inf)
+    g = np.empty(n)
+    hh = np.empty(n)
+    for d in range(nd):
+        for i in range(h):
+            pad[k:k + w] = src[d, i]
+            for p in range(n):
+                g[p] = pad[p] if p % s == 0 else max(g[p - 1], pad[p])
+            for p in range(n - 1, -1, -1):
+                hh[p] = pad[p] if ((p + 1) % s == 0 or p == n - 1) else max(hh[p + 1], pad[p])
+            for c in range(w):
+                out[d, i, c] = max(hh[c], g[c + 2 * k])
+
+
+def _shift_max(cost: np.ndarray, size: int) -> np.ndarray:
+    """``scipy.ndimage.maximum_filter(cost, size=(1, size, size), mode="nearest")`` (the same values: the
+    maximum over a window clipped to the image equals the maximum with the border value repeated); odd
+    sizes in two compiled passes (scipy's took about 0.11 s per call on a 49 x 260 x 346 volume), even
+    ones by scipy."""
+    if size % 2 == 0:
+        return maximum_filter(cost, size=(1, size, size), mode="nearest")
+    cost = np.ascontiguousarray(cost, dtype=np.float64)
+    rows = np.empty_like(cost)
+    _running_max_rows(cost, size // 2, rows)
+    out = np.empty_like(cost)
+    _running_max_cols(rows, size // 2, out)
     return out
 
 
 def _match_one(cost: np.ndarray, shift_window: int, min_ncc: float, lr_tolerance: float | None):
     """(disparity, matched, peak) of one shiftable-window size on the NCC volume ``cost``."""
     if shift_window > 1:
-        cost = maximum_filter(cost, size=(1, shift_window, shift_window), mode="nearest")
+        cost = _shift_max(cost, shift_window)
     disparity, peak, inner = _best(cost)
     matched = inner & (peak >= min_ncc)
     if lr_tolerance is not None:
-        back, back_peak, back_inner = _best(_right_view(cost))
+        back, back_peak, back_inner = _best(cost, right_view=True)
         back = np.where(back_inner & (back_peak >= min_ncc), back, np.nan)
         h, w = disparity.shape
         col = np.clip(np.rint(np.arange(w)[None, :] - disparity).astype(np.int64), 0, w - 1)

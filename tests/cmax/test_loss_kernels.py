@@ -382,6 +382,15 @@ def test_linear_field_equals_flow_then_chain_rule():
         np.testing.assert_allclose(b[1], a[1], rtol=1e-10, atol=1e-14)
         assert np.count_nonzero(b[1]) == 5
 
+    # the value alone: bit for bit the value of the call with the gradient, for both index layouts and
+    # every normalisation (the soft count's gradient terms must not leak into the value)
+    for mode in ("none", "touched", "soft"):
+        other = TimestampLoss(shape, (0.0, 0.5, 1.0), eps=0.05, normalize=mode)
+        for a_u, a_v in ((iu, iv), (row_u, row_v)):
+            with_grad = other.linear_field(x, y, tau, pol, a_u, wu, a_v, wv, theta)[0]
+            alone = other.linear_field(x, y, tau, pol, a_u, wu, a_v, wv, theta, grad=False)
+            assert isinstance(alone, float) and alone == with_grad
+
 
 @pytest.mark.parametrize("normalize", ["none", "touched", "soft"])
 @pytest.mark.parametrize("refs", [(0.0, 1.0), (0.0, 0.5, 1.0), (0.3,)])

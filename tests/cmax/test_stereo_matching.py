@@ -2,10 +2,10 @@
 
 import numpy as np
 import pytest
-from scipy.ndimage import gaussian_filter
+from scipy.ndimage import gaussian_filter, maximum_filter
 
 from cmax.loss_kernels import splat
-from cmax.stereo_matching import fill_background, fill_nearest, match_disparity, ncc_cost_volume
+from cmax.stereo_matching import _best, _shift_max, fill_background, fill_nearest, match_disparity, ncc_cost_volume
 from tests import naive
 
 
@@ -166,3 +166,46 @@ def test_shift_windows_must_agree():
         match_disparity(left, right, shift_window=(7, 0), **kw)
     with pytest.raises(ValueError, match="agree_tolerance"):
         match_disparity(left, right, shift_window=(7, 13), agree_tolerance=-1.0, **kw)
+
+
+def _naive_best(cost):
+    """The best disparity of a (D, H, W) volume with numpy's argmax and gathers (the reference)."""
+    nd = cost.shape[0]
+    j = np.argmax(cost, axis=0)
+    peak = np.take_along_axis(cost, j[None], 0)[0]
+    lo = np.take_along_axis(cost, np.clip(j - 1, 0, nd - 1)[None], 0)[0]
+    hi = np.take_along_axis(cost, np.clip(j + 1, 0, nd - 1)[None], 0)[0]
+    inner = (j > 0) & (j < nd - 1)
+    curv = lo - 2.0 * peak + hi
+    with np.errstate(divide="ignore", invalid="ignore"):
+        offset = np.where(inner & (curv < 0), 0.5 * (lo - hi) / np.where(curv < 0, curv, -1.0), 0.0)
+    return j + np.clip(offset, -0.5, 0.5), peak, inner
+
+
+def _naive_right_view(cost):
+    nd, _, w = cost.shape
+    out = np.full_like(cost, -1.0)
+    for d in range(nd):
+        out[d, :, : w - d] = cost[d, :, d:]
+    return out
+
+
+@pytest.mark.parametrize("right_view", [False, True])
+def test_best_disparity_kernel_matches_numpy(right_view):
+    rng = np.random.default_rng(5)
+    # values on a coarse grid (many ties: the first maximum must win, as argmax's), plus -1 cells
+    cost = np.round(rng.uniform(-1.0, 1.0, (9, 7, 12)), 1)
+    cost[:, 2, 3] = 0.5  # a flat pixel: every disparity ties
+    cost[0, 4, 5], cost[-1, 5, 6] = 2.0, 2.0  # peaks at either end of the range
+    ref = _naive_best(_naive_right_view(cost) if right_view else cost)
+    got = _best(cost, right_view=right_view)
+    for a, b in zip(got, ref, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("size", [1, 2, 3, 5, 11, 17])
+def test_shift_window_maximum_matches_scipy(size):
+    rng = np.random.default_rng(size)
+    cost = np.round(rng.uniform(-1.0, 1.0, (4, 13, 19)), 2)  # ties included
+    ref = maximum_filter(cost, size=(1, size, size), mode="nearest")
+    np.testing.assert_array_equal(_shift_max(cost, size), ref)

@@ -53,6 +53,13 @@ def test_floor_with_the_right_window_and_another_objective(seq):
     np.testing.assert_allclose(var["mean_direction"], base["mean_direction"])
     with pytest.raises(ValueError, match="unknown objective"):
         pose_loss_floor(seq["data"], seq["gt"], seq["calib_dir"], objective="contrast")
+    # the loss's eps reaches the refinement: the default's figures at 0.05, others at another eps
+    same = pose_loss_floor(seq["data"], seq["gt"], seq["calib_dir"], dt=4, step=2, min_events=300, eps=0.05)
+    np.testing.assert_array_equal(same["from_gt"], base["from_gt"])
+    small = pose_loss_floor(seq["data"], seq["gt"], seq["calib_dir"], dt=4, step=2, min_events=300, eps=1e-3)
+    assert small["windows"] == base["windows"] and not np.allclose(small["from_gt"], base["from_gt"])
+    with pytest.raises(ValueError, match="eps must be > 0"):
+        pose_loss_floor(seq["data"], seq["gt"], seq["calib_dir"], eps=0.0)
 
 
 def test_refine_with_depth_checks_its_depth(seq):
