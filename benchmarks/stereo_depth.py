@@ -4,6 +4,7 @@ Usage::
 
     python benchmarks/stereo_depth.py [--out DIR] [--duration 2] [--seed 1]
                                       [--cases indoor_flying:4 indoor_flying:1 outdoor_driving:1]
+                                      [--min-window-events N]
 
 For each case ``SCENE:DT`` it simulates ``SCENE`` (``cmax simulate``, both cameras, full DAVIS 346
 resolution; reused when ``DIR`` already holds it), solves its windows of ``DT`` frames
@@ -14,7 +15,9 @@ slow windows ``no_motion``; stereo matching gives them depth all the same).
 Beside it: the mean GT depth of the pixels it is measured on (event pixels with GT depth under 10 m,
 the depth frames ``cmax evaluate`` uses, of the windows the matching solve scored), the issue's bar
 (10 % of that mean), ARPE and ARRE, and the solver's seconds per window (wall time, for scale only: an accuracy
-tool, not a speed benchmark).
+tool, not a speed benchmark). ``--min-window-events N``: the solves get ``cmax solve``'s option of that
+name (a window with fewer events is solved on the N events centred on it; its depth is scored at its
+own events, as always); their files are named ``..._mweN.h5``.
 """
 
 from __future__ import annotations
@@ -65,7 +68,12 @@ def main(argv=None) -> int:
     p.add_argument("--duration", type=float, default=2.0)
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--cases", nargs="+", default=["indoor_flying:4", "indoor_flying:1", "outdoor_driving:1"])
+    p.add_argument("--min-window-events", type=int, default=0, metavar="N",
+                   help="cmax solve's --min-window-events (default 0: off)")
     args = p.parse_args(argv)
+    if args.min_window_events < 0:
+        raise SystemExit(f"--min-window-events must be >= 0, got {args.min_window_events}")
+    tag = f"_mwe{args.min_window_events}" if args.min_window_events else ""
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     cols = ([f"{m}: depth error at 10 m" for m in DEPTH_METHODS] + [f"{m}: ARPE / ARRE" for m in DEPTH_METHODS]
@@ -81,12 +89,12 @@ def main(argv=None) -> int:
         data, gt, calib = (str(out / f"{name}_{k}") for k in ("data.hdf5", "gt.hdf5", "calib"))
         errors, arpes, arres, secs, frames = [], [], [], [], []
         for method in DEPTH_METHODS:
-            pred = out / f"{name}_dt{dt}_{method}.h5"
+            pred = out / f"{name}_dt{dt}_{method}{tag}.h5"
             t = time.perf_counter()
             with contextlib.redirect_stdout(io.StringIO()):
                 rc = cli(["solve", data, "--out", str(pred), "--method", "stereo-egomotion", "--calib", calib,
                           "--dt", str(dt), "--frame-step", "4", "--stereo-depth", method, "--no-progress",
-                          "--overwrite"])
+                          "--overwrite", "--min-window-events", str(args.min_window_events)])
                 if rc != 0:
                     raise SystemExit(f"cmax solve failed on {case} ({method})")
                 n = len(MvsecData(data, "left").frame_windows(dt, 4))
@@ -101,7 +109,7 @@ def main(argv=None) -> int:
             arpes.append(m.get("egomotion", {}).get("arpe_deg", float("nan")))
             arres.append(m.get("egomotion", {}).get("arre_rad", float("nan")))
         # over the windows the matching solve's depth is scored on (status ok or no_motion_depth)
-        status = np.array(read_result(out / f"{name}_dt{dt}_matching.h5", load_flow=False).status)
+        status = np.array(read_result(out / f"{name}_dt{dt}_matching{tag}.h5", load_flow=False).status)
         ok = np.flatnonzero(np.isin(status, ["ok", NO_MOTION_DEPTH]))
         mean = mean_gt_depth(data, gt, dt, 4, ok) if ok.size else float("nan")
         cells = ([f"{e:.3f} m ({n} windows)" for e, n in zip(errors, frames, strict=True)]

@@ -10,8 +10,9 @@ disparity ``d = fx b rho``. Two ways to make depth and speed metric (``depth_met
 start (the right events by the flow at their own pixel: the same rigid motion seen from 10 cm away;
 the small ``w x b`` and disparity terms of the right flow are neglected), splatted per polarity
 (:func:`cmax.loss_kernels.splat`) and blurred by ``blur_px``; the two sharp images are matched
-(:func:`cmax.stereo_matching.match_disparity`: windowed NCC, shiftable windows of 11 and 17 px that
-must agree, sub-pixel parabola, left-right consistency check). Matched pixels give
+(:func:`cmax.stereo_matching.match_disparity`: windowed NCC over 15 x 23 px, shiftable windows of 1 x 11
+px (along the row: a road's disparity changes down the image) and 17 x 17 px that must agree, sub-pixel
+parabola, left-right consistency check). Matched pixels give
 ``rho = d / (fx b)``; the others take, along their row, the farther of the nearest matches on either
 side (``depth_fill="background"``; rows without a match: the nearest match).
 The depth does not depend on the monocular depth at all (whose shape follows the monocular
@@ -43,7 +44,11 @@ event-weighted median over the refined patches of ``k / factor``. Flagged ``ster
 the correlation peak is at the edge of the speed grid or not above the zero-disparity correlation.
 
 Measured on the simulator's stereo sequences (``python benchmarks/stereo_depth.py``, 2 s of
-``indoor_flying`` and ``outdoor_driving``, seeds 1 / 2, 16 windows each). With the left-right check,
+``indoor_flying`` and ``outdoor_driving``, seeds 1 / 2, 16 windows each). With the row-wise windows
+(2026-12-14) and ``--min-window-events 15000``: depth error at 10 m indoor dt = 4 0.379 / 0.355 m,
+indoor dt = 1 0.375 / 0.366 m, driving dt = 1 0.515 / 0.657 m, every case under 10 % of its mean depth,
+as are the six of held-out seeds 3 / 4 (``benchmarks/README.md``). Before them, with the 23 x 23 px
+window and square shifts (``MATCH_WINDOWS["square"]``), and with the left-right check,
 the two shift windows and the background fill (the defaults; ``benchmarks/README.md``): depth error
 at 10 m indoor dt = 4 0.380 / 0.361 m, indoor dt = 1 0.571 / 0.366 m, driving dt = 1 0.653 / 0.820 m;
 ARPE 22.9 / 5.1, 69.6 / 17.4, 10.1 / 11.3 deg. Before them, ``"scale"`` -> ``"matching"``:
@@ -115,10 +120,10 @@ from .motion_models import rotation_basis, translation_basis
 from .patch_flow import _blas_controller
 from .patch_model import PatchGrid
 from .rigid_fit import sphere_directions
-from .stereo_matching import fill_background, fill_nearest, match_disparity
+from .stereo_matching import _radii, _shift_sizes, fill_background, fill_nearest, match_disparity
 
-__all__ = ["DEPTH_FILLS", "DEPTH_METHODS", "DEFAULT_SPEEDS_M_PER_S", "NO_MOTION_DEPTH", "StereoEgomotionSolver",
-           "rigid_linear_bases"]
+__all__ = ["DEPTH_FILLS", "DEPTH_METHODS", "DEFAULT_SPEEDS_M_PER_S", "MATCH_WINDOWS", "NO_MOTION_DEPTH",
+           "StereoEgomotionSolver", "rigid_linear_bases"]
 
 #: The ways to make the monocular solve metric (see the module docstring).
 DEPTH_METHODS = ("matching", "scale")
@@ -165,6 +170,12 @@ def rigid_linear_bases(camera: PinholeCamera, x, y, rho, baseline_m: float = 0.0
     return np.hstack([bu, rho[:, None] * au]), np.hstack([bv, rho[:, None] * av])
 
 
+#: Named matching windows (``cmax solve --stereo-match-window``): ``(match_radius, match_shift_window)``.
+#: ``"rows"`` (the default since 2026-12-14): a 15 x 23 px window whose first shift runs along the row only;
+#: ``"square"``: the 23 x 23 px window and square shifts of 11 and 17 px used before.
+MATCH_WINDOWS = {"rows": ((7, 11), ((1, 11), 17)), "square": (11, (11, 17))}
+
+
 class StereoEgomotionSolver:
     """Metric egomotion and depth of a left window with its right window.
 
@@ -181,9 +192,12 @@ class StereoEgomotionSolver:
         depth_method: ``"matching"`` (default) or ``"scale"`` (module docstring).
         max_disparity_px, match_radius, match_shift_window, match_min_ncc, match_lr_tolerance_px: the
             matching's disparity range (px; default 48, at most the image width less one: 48 px is 0.47 m
-            at 226 px x 10 cm, MVSEC), window radius, shiftable-window sizes (the first gives the
-            disparity; matches must agree within 1 px with the others'), matching threshold and
-            left-right consistency tolerance (px; None: no check)
+            at 226 px x 10 cm, MVSEC), window radius (an int, or (rows, columns); default (7, 11), a
+            15 x 23 px window), shiftable windows (ints for squares, (rows, columns) for rectangles; the
+            first gives the disparity, and matches must agree within 1 px with the others'; default
+            ((1, 11), 17): the first shifts along the row only, so that on a surface whose disparity
+            changes down the image, a road, a pixel keeps its own row's disparity), matching threshold
+            and left-right consistency tolerance (px; None: no check)
             (:func:`cmax.stereo_matching.match_disparity`); depth_fill: ``"background"`` (default:
             :func:`cmax.stereo_matching.fill_background`, then the nearest match for rows without one) or
             ``"nearest"`` (:func:`cmax.stereo_matching.fill_nearest` only), the pixels without a match;
@@ -215,7 +229,7 @@ class StereoEgomotionSolver:
     def __init__(self, left: PinholeCamera, right: PinholeCamera, right_source=None,
                  config: EgomotionConfig | None = None, speeds_m_per_s=None, blur_px: float = 1.0,
                  patch_px: int = 32, depth_method: str = "matching", max_disparity_px: int | None = None,
-                 match_radius: int = 11, match_shift_window: int | tuple = (11, 17), match_min_ncc: float = 0.5,
+                 match_radius=(7, 11), match_shift_window=((1, 11), 17), match_min_ncc: float = 0.5,
                  match_lr_tolerance_px: float | None = 1.0, depth_fill: str = "background",
                  min_matched_fraction: float = 0.2, min_median_ncc: float = 0.7, refine_motion: bool = True,
                  refine_max_events: int = 30000, refine_max_iter: int = 60,
@@ -253,15 +267,14 @@ class StereoEgomotionSolver:
             max_disparity_px = min(48, width - 1)
         if not 2 <= int(max_disparity_px) < width:
             raise ValueError(f"max_disparity_px must be in [2, {width}) (the image width), got {max_disparity_px}")
-        shift = match_shift_window if isinstance(match_shift_window, (tuple, list)) else (match_shift_window,)
-        if int(match_radius) < 1 or not shift or min(int(k) for k in shift) < 1:
-            raise ValueError("match_radius and match_shift_window (each size) must be >= 1")
+        radius = _radii(match_radius)  # ValueError naming the radius
+        shift = _shift_sizes(match_shift_window)  # ValueError naming shift_window
         if not (-1.0 <= match_min_ncc <= 1.0 and -1.0 <= min_median_ncc <= 1.0 and 0.0 <= min_matched_fraction <= 1.0):
             raise ValueError("match_min_ncc and min_median_ncc must be in [-1, 1], min_matched_fraction in [0, 1]")
         self.depth_method = depth_method
         self.max_disparity_px = int(max_disparity_px)
-        self.match_radius = int(match_radius)
-        self.match_shift_window = tuple(int(k) for k in shift)
+        self.match_radius = radius  # (rows, columns)
+        self.match_shift_window = shift  # ((rows, columns), ...)
         self.match_min_ncc = float(match_min_ncc)
         if match_lr_tolerance_px is not None and not match_lr_tolerance_px >= 0:
             raise ValueError(f"match_lr_tolerance_px must be >= 0 or None, got {match_lr_tolerance_px}")
@@ -301,8 +314,9 @@ class StereoEgomotionSolver:
         """The stereo step's settings (plain values, for result-file attributes)."""
         out = {"depth_method": self.depth_method, "blur_px": self.blur_px}
         if self.depth_method == "matching":
-            out.update(max_disparity_px=self.max_disparity_px, match_radius=self.match_radius,
-                       match_shift_window=list(self.match_shift_window), match_min_ncc=self.match_min_ncc,
+            out.update(max_disparity_px=self.max_disparity_px, match_radius=list(self.match_radius),
+                       match_shift_window=[list(k) for k in self.match_shift_window],
+                       match_min_ncc=self.match_min_ncc,
                        match_lr_tolerance_px=("none" if self.match_lr_tolerance_px is None
                                               else self.match_lr_tolerance_px),
                        depth_fill=self.depth_fill,

@@ -59,7 +59,7 @@ def _box(s, y0, y1, x0, x1):
 
 
 @njit(cache=True)
-def _cost_kernel(a, b, max_d, r, out):
+def _cost_kernel(a, b, max_d, ry, rx, out):
     c_n, h, w = a.shape
     sa = np.zeros((c_n, h + 1, w + 1))
     saa = np.zeros((c_n, h + 1, w + 1))
@@ -84,11 +84,11 @@ def _cost_kernel(a, b, max_d, r, out):
             _integral(sq, sbb[c])
             _integral(prod, sab[c])
         for i in range(h):
-            y0 = max(i - r, 0)
-            y1 = min(i + r + 1, h)
+            y0 = max(i - ry, 0)
+            y1 = min(i + ry + 1, h)
             for j in range(w):
-                x0 = max(j - r, 0)
-                x1 = min(j + r + 1, w)
+                x0 = max(j - rx, 0)
+                x1 = min(j + rx + 1, w)
                 n = float((y1 - y0) * (x1 - x0))
                 cov = 0.0
                 va = 0.0
@@ -119,17 +119,25 @@ def _images(a, b) -> tuple[np.ndarray, np.ndarray]:
     return np.ascontiguousarray(a), np.ascontiguousarray(b)
 
 
-def ncc_cost_volume(left, right, max_disparity: int, radius: int) -> np.ndarray:
+def _radii(radius) -> tuple[int, int]:
+    """(row radius, column radius) of ``radius``: an int (a square window) or a (rows, columns) pair."""
+    r = (radius, radius) if np.ndim(radius) == 0 else tuple(radius)
+    if len(r) != 2 or min(int(k) for k in r) < 1 or any(int(k) != k for k in r):
+        raise ValueError(f"radius must be an int >= 1 or a (rows, columns) pair of them, got {radius!r}")
+    return int(r[0]), int(r[1])
+
+
+def ncc_cost_volume(left, right, max_disparity: int, radius) -> np.ndarray:
     """(max_disparity + 1, H, W) windowed NCC of ``left(x)`` with ``right(x - d)`` (see the module
-    docstring); -1 where either window has no variance. ``left``, ``right``: (H, W) or (C, H, W)."""
+    docstring); -1 where either window has no variance. ``left``, ``right``: (H, W) or (C, H, W).
+    ``radius``: an int (a ``2 radius + 1`` square) or (row radius, column radius)."""
     a, b = _images(left, right)
-    max_disparity, radius = int(max_disparity), int(radius)
+    max_disparity = int(max_disparity)
     if max_disparity < 2 or max_disparity >= a.shape[2]:
         raise ValueError(f"max_disparity must be in [2, image width), got {max_disparity}")
-    if radius < 1:
-        raise ValueError(f"radius must be >= 1, got {radius}")
+    ry, rx = _radii(radius)
     out = np.empty((max_disparity + 1,) + a.shape[1:])
-    _cost_kernel(a, b, max_disparity, radius, out)
+    _cost_kernel(a, b, max_disparity, ry, rx, out)
     return out
 
 
@@ -227,25 +235,44 @@ def _running_max_cols(src, k, out):
                 out[d, i, c] = max(hh[c], g[c + 2 * k])
 
 
-def _shift_max(cost: np.ndarray, size: int) -> np.ndarray:
-    """``scipy.ndimage.maximum_filter(cost, size=(1, size, size), mode="nearest")`` (the same values: the
-    maximum over a window clipped to the image equals the maximum with the border value repeated); odd
-    sizes in two compiled passes (scipy's took about 0.11 s per call on a 49 x 260 x 346 volume), even
-    ones by scipy."""
-    if size % 2 == 0:
-        return maximum_filter(cost, size=(1, size, size), mode="nearest")
-    cost = np.ascontiguousarray(cost, dtype=np.float64)
-    rows = np.empty_like(cost)
-    _running_max_rows(cost, size // 2, rows)
-    out = np.empty_like(cost)
-    _running_max_cols(rows, size // 2, out)
+def _shift_max(cost: np.ndarray, rows: int, cols: int | None = None) -> np.ndarray:
+    """``scipy.ndimage.maximum_filter(cost, size=(1, rows, cols), mode="nearest")`` (``cols`` None: a
+    ``rows`` square). The same values: the maximum over a window clipped to the image equals the maximum
+    with the border value repeated. Odd sizes in compiled passes (scipy's took about 0.11 s per call on a
+    49 x 260 x 346 volume), even ones by scipy."""
+    cols = rows if cols is None else cols
+    if rows % 2 == 0 or cols % 2 == 0:
+        return maximum_filter(cost, size=(1, rows, cols), mode="nearest")
+    out = np.ascontiguousarray(cost, dtype=np.float64)
+    if rows > 1:
+        src, out = out, np.empty_like(out)
+        _running_max_rows(src, rows // 2, out)
+    if cols > 1:
+        src, out = out, np.empty_like(out)
+        _running_max_cols(src, cols // 2, out)
     return out
 
 
-def _match_one(cost: np.ndarray, shift_window: int, min_ncc: float, lr_tolerance: float | None):
-    """(disparity, matched, peak) of one shiftable-window size on the NCC volume ``cost``."""
-    if shift_window > 1:
-        cost = _shift_max(cost, shift_window)
+def _shift_sizes(shift_window) -> tuple[tuple[int, int], ...]:
+    """The shiftable windows as (rows, columns) pairs: an int (one square), a tuple of ints (squares) or of
+    ints and (rows, columns) pairs."""
+    items = shift_window if isinstance(shift_window, (tuple, list)) else (shift_window,)
+    sizes = []
+    for k in items:
+        pair = (k, k) if np.ndim(k) == 0 else tuple(k)
+        if len(pair) != 2 or min(int(a) for a in pair) < 1 or any(int(a) != a for a in pair):
+            raise ValueError(f"shift_window must be >= 1, (rows, columns) pairs of such, or a tuple of "
+                             f"them, got {shift_window!r}")
+        sizes.append((int(pair[0]), int(pair[1])))
+    if not sizes:
+        raise ValueError(f"shift_window must be >= 1 (or a tuple of such), got {shift_window!r}")
+    return tuple(sizes)
+
+
+def _match_one(cost: np.ndarray, shift: tuple[int, int], min_ncc: float, lr_tolerance: float | None):
+    """(disparity, matched, peak) of one shiftable window (rows, columns) on the NCC volume ``cost``."""
+    if max(shift) > 1:
+        cost = _shift_max(cost, *shift)
     disparity, peak, inner = _best(cost)
     matched = inner & (peak >= min_ncc)
     if lr_tolerance is not None:
@@ -258,22 +285,21 @@ def _match_one(cost: np.ndarray, shift_window: int, min_ncc: float, lr_tolerance
     return disparity, matched, peak
 
 
-def match_disparity(left, right, max_disparity: int = 48, radius: int = 11, shift_window: int | tuple = 11,
+def match_disparity(left, right, max_disparity: int = 48, radius=11, shift_window=11,
                     min_ncc: float = 0.5, lr_tolerance: float | None = None,
                     agree_tolerance: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """Disparity (H, W) float64 (px, NaN where not matched) and the best correlation (H, W).
 
     ``left``, ``right``: images (H, W) or (C, H, W) of a rectified pair; the left pixel ``x`` is matched
     with the right pixel ``x - d``, ``0 < d < max_disparity``. See the module docstring for the cost,
-    ``shift_window`` (1: off), the matching test and ``lr_tolerance`` (px; None: no left-right check).
-    Several shift windows (a tuple): the disparity and correlation are the first's, and a pixel is
-    matched only where it is matched with every size and their disparities agree within
-    ``agree_tolerance`` px (a match that depends on which nearby window is taken, as beside a near
+    ``radius`` (an int, or (rows, columns) radii), ``shift_window`` (1: off; an int is a square, a
+    (rows, columns) pair a rectangle), the matching test and ``lr_tolerance`` (px; None: no left-right
+    check). Several shift windows (a tuple of ints or pairs): the disparity and correlation are the
+    first's, and a pixel is matched only where it is matched with every size and their disparities agree
+    within ``agree_tolerance`` px (a match that depends on which nearby window is taken, as beside a near
     object's edge, is rejected).
     """
-    sizes = tuple(int(k) for k in (shift_window if isinstance(shift_window, (tuple, list)) else (shift_window,)))
-    if not sizes or min(sizes) < 1:
-        raise ValueError(f"shift_window must be >= 1 (or a tuple of such), got {shift_window}")
+    sizes = _shift_sizes(shift_window)
     if lr_tolerance is not None and not lr_tolerance >= 0:
         raise ValueError(f"lr_tolerance must be >= 0 px or None, got {lr_tolerance}")
     if not agree_tolerance >= 0:

@@ -18,7 +18,8 @@ entry. Errors from bad input print one line ``cmax: error: ...`` and exit with s
 ``--rigid-init flow|sweep`` picks the start of the 6-DoF solve (:class:`cmax.egomotion.EgomotionConfig`);
 ``--stereo-depth matching|scale`` how stereo-egomotion makes depth and speed metric (:mod:`cmax.stereo`);
 ``--stereo-right-weight W`` the right window's weight in its motion refinement (default 1; 0: left only);
-``--no-static-depth`` leaves its windows without motion without depth (default: ``no_motion_depth``).
+``--no-static-depth`` leaves its windows without motion without depth (default: ``no_motion_depth``);
+``--stereo-match-window rows|square`` its matching windows (:data:`cmax.stereo.MATCH_WINDOWS`; default rows).
 
 ``cmax evaluate --data D --gt G --pred RESULT.h5 --dt 1|4 [--protocol evflownet|standard] --out DIR``
 scores a result file against MVSEC ground truth (:func:`eval.evaluate.evaluate_flow`): writes
@@ -53,7 +54,7 @@ from cmax.events import EventsError, load_npz
 from cmax.mvsec import MvsecData, MvsecFormatError
 from cmax.patch_flow import PatchFlowConfig, solve_patch_flow
 from cmax.result_file import ResultFileError, read_result, summarize
-from cmax.stereo import DEPTH_METHODS
+from cmax.stereo import DEPTH_METHODS, MATCH_WINDOWS
 from eval.evaluate import EvaluationError, evaluate_flow
 from eval.protocols import PROTOCOLS
 from eval.tables import FLOW_SEQUENCES, TableError, load_results, results_tables, tables_from_dirs, write_text_atomic
@@ -122,6 +123,10 @@ def _add_solve(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-static-depth", action="store_true",
                    help="stereo-egomotion (matching): leave the windows without motion (no_motion) without depth "
                         "(default: the matched depth of their unwarped events, status no_motion_depth)")
+    p.add_argument("--stereo-match-window", choices=tuple(MATCH_WINDOWS), default=None,
+                   help="stereo-egomotion (matching): the stereo matching windows; rows (default: 15 x 23 px, the "
+                        "first shiftable window moving along the row only) or square (23 x 23 px, square shifts "
+                        "of 11 and 17 px: the matcher before 2026-12-14)")
 
 
 #: ``cmax solve --method`` choices.
@@ -170,6 +175,8 @@ def _egomotion_solver(args, source):
             extra = {} if args.stereo_right_weight is None else {"refine_right_weight": args.stereo_right_weight}
             if args.no_static_depth:
                 extra["static_depth"] = False
+            if args.stereo_match_window is not None:
+                extra["match_radius"], extra["match_shift_window"] = MATCH_WINDOWS[args.stereo_match_window]
             solver = StereoEgomotionSolver(cam, right_cam, right, config, depth_method=args.stereo_depth, **extra)
             attrs["stereo"] = solver.settings()
             attrs["linear_velocity_unit"] = "m/s"
@@ -210,7 +217,8 @@ def _check_solve_args(args) -> None:
     if args.stereo_depth != "matching" and args.method != "stereo-egomotion":
         raise CliError("--stereo-depth applies to --method stereo-egomotion")
     for given, flag in ((args.stereo_right_weight is not None, "--stereo-right-weight"),
-                        (args.no_static_depth, "--no-static-depth")):
+                        (args.no_static_depth, "--no-static-depth"),
+                        (args.stereo_match_window is not None, "--stereo-match-window")):
         if given and (args.method != "stereo-egomotion" or args.stereo_depth != "matching"):
             raise CliError(f"{flag} applies to --method stereo-egomotion --stereo-depth matching")
     if args.stereo_right_weight is not None and not (math.isfinite(args.stereo_right_weight)

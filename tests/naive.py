@@ -239,10 +239,12 @@ def synthetic_constant_flow(seed: int, u: float, v: float, shape=(32, 32), point
     return x, y, tau.ravel(), pol
 
 
-def ncc_cost_volume(left, right, max_disparity: int, radius: int) -> np.ndarray:
-    """NCC of left(x) with right(x - d) over the (2 radius + 1)-square window around each pixel, clipped
-    to the image (right = 0 where x - d < 0): per channel, covariance and variances around the window
-    means, summed over the channels; -1 where either variance is (numerically) zero."""
+def ncc_cost_volume(left, right, max_disparity: int, radius) -> np.ndarray:
+    """NCC of left(x) with right(x - d) over the (2 radius + 1)-square window around each pixel (radius a
+    (rows, columns) pair: a rectangle), clipped to the image (right = 0 where x - d < 0): per channel,
+    covariance and variances around the window means, summed over the channels; -1 where either variance
+    is (numerically) zero."""
+    ry, rx = (radius, radius) if np.ndim(radius) == 0 else radius
     a = np.asarray(left, dtype=np.float64)
     b = np.asarray(right, dtype=np.float64)
     c_n, h, w = a.shape
@@ -252,8 +254,8 @@ def ncc_cost_volume(left, right, max_disparity: int, radius: int) -> np.ndarray:
         shifted[:, :, d:] = b[:, :, : w - d]
         for i in range(h):
             for j in range(w):
-                ys = slice(max(i - radius, 0), min(i + radius + 1, h))
-                xs = slice(max(j - radius, 0), min(j + radius + 1, w))
+                ys = slice(max(i - ry, 0), min(i + ry + 1, h))
+                xs = slice(max(j - rx, 0), min(j + rx + 1, w))
                 wa = a[:, ys, xs].reshape(c_n, -1)
                 wb = shifted[:, ys, xs].reshape(c_n, -1)
                 da = wa - wa.mean(axis=1, keepdims=True)

@@ -19,6 +19,10 @@ def test_cost_volume_matches_naive():
     # a single-channel (H, W) pair is one channel
     np.testing.assert_allclose(ncc_cost_volume(a[0], b[0], 3, 1), naive.ncc_cost_volume(a[:1], b[:1], 3, 1),
                                atol=1e-9)
+    # rectangular windows: (row radius, column radius)
+    for radius in ((1, 3), (3, 1)):
+        np.testing.assert_allclose(ncc_cost_volume(a, b, 6, radius), naive.ncc_cost_volume(a, b, 6, radius),
+                                   atol=1e-9)
 
 
 def _dots(shape, disparity, seed=0, n=3000):
@@ -75,8 +79,12 @@ def test_textureless_and_bad_input():
         ncc_cost_volume(flat, flat, 30, 2)
     with pytest.raises(ValueError, match="radius"):
         ncc_cost_volume(flat, flat, 5, 0)
-    with pytest.raises(ValueError, match="shift_window"):
-        match_disparity(flat, flat, max_disparity=5, shift_window=0)
+    for radius in ((2, 0), (1, 2, 3), 1.5):
+        with pytest.raises(ValueError, match="radius"):
+            ncc_cost_volume(flat, flat, 5, radius)
+    for shift in (0, (3, (1, 0)), ((1, 2, 3),), ()):
+        with pytest.raises(ValueError, match="shift_window"):
+            match_disparity(flat, flat, max_disparity=5, shift_window=shift)
 
 
 def test_fill_nearest():
@@ -203,9 +211,27 @@ def test_best_disparity_kernel_matches_numpy(right_view):
         np.testing.assert_array_equal(a, b)
 
 
-@pytest.mark.parametrize("size", [1, 2, 3, 5, 11, 17])
+@pytest.mark.parametrize("size", [1, 2, 3, 5, 11, 17, (1, 11), (3, 1), (5, 17), (2, 5)])
 def test_shift_window_maximum_matches_scipy(size):
-    rng = np.random.default_rng(size)
+    rows, cols = (size, size) if np.ndim(size) == 0 else size
+    rng = np.random.default_rng(rows * 100 + cols)
     cost = np.round(rng.uniform(-1.0, 1.0, (4, 13, 19)), 2)  # ties included
-    ref = maximum_filter(cost, size=(1, size, size), mode="nearest")
-    np.testing.assert_array_equal(_shift_max(cost, size), ref)
+    ref = maximum_filter(cost, size=(1, rows, cols), mode="nearest")
+    np.testing.assert_array_equal(_shift_max(cost, rows, cols), ref)
+
+
+def test_rectangular_shift_window_keeps_the_rows_of_a_slanted_plane():
+    """A plane whose disparity grows down the image (a road seen from a car): a square shift window lets a
+    pixel take a window centred rows away, at another disparity; one that shifts along the row does not."""
+    shape = (64, 96)
+    slant = lambda x, y: 4.0 + 0.08 * y  # noqa: E731  (px of disparity per row)
+    left, right = _dots(shape, slant, seed=3, n=2500)
+    truth = slant(0.0, np.arange(shape[0]))[:, None] * np.ones(shape)
+    kw = dict(max_disparity=16, radius=(3, 7), lr_tolerance=1.0)
+    errors = {}
+    for name, shift in (("square", 11), ("rows", (1, 11))):
+        d, _ = match_disparity(left, right, shift_window=shift, **kw)
+        inside = np.isfinite(d)
+        inside[:8], inside[-8:], inside[:, :24], inside[:, -8:] = False, False, False, False
+        errors[name] = float(np.mean(np.abs(d - truth)[inside]))
+    assert errors["rows"] < 0.8 * errors["square"], errors

@@ -67,15 +67,17 @@ def test_egomotion_and_stereo_write_velocities_and_depth(sim, tmp_path, capsys):
     res = read_result(pred, load_flow=False)
     assert res.attrs["linear_velocity_unit"] == "m/s" and res.attrs["flicker_filter"] == "detected"
     assert res.extras["inverse_depth"].shape[1:] == (130, 173)
-    assert res.attrs["stereo"]["depth_method"] == "matching" and res.attrs["stereo"]["match_radius"] == 11
+    assert res.attrs["stereo"]["depth_method"] == "matching" and res.attrs["stereo"]["match_radius"] == [7, 11]
     assert res.attrs["stereo"]["refine_right_weight"] == 1.0
     left_only = tmp_path / "stereo_left_only.h5"
     rc, _, err = cli(capsys, "solve", sim["data"], "--out", left_only, "--method", "stereo-egomotion", "--calib",
                      sim["calib_dir"], "--no-progress", "--frame-step", 12, "--stereo-right-weight", 0,
-                     "--no-static-depth")
+                     "--no-static-depth", "--stereo-match-window", "square")
     assert rc == 0, err
     settings = read_result(left_only, load_flow=False).attrs["stereo"]
     assert settings["refine_right_weight"] == 0.0 and not settings["static_depth"]
+    assert settings["match_radius"] == [11, 11] and settings["match_shift_window"] == [[11, 11], [17, 17]]
+    assert res.attrs["stereo"]["match_shift_window"] == [[1, 11], [17, 17]]
     assert res.attrs["stereo"]["static_depth"]
     # the previous method, by name; the matched depth differs from it
     old = tmp_path / "stereo_scale.h5"
@@ -121,4 +123,7 @@ def test_bad_input(sim, tmp_path, capsys):
     rc, _, err = cli(capsys, "solve", sim["data"], "--out", out, "--method", "stereo-egomotion", "--calib",
                      sim["calib_dir"], "--stereo-depth", "scale", "--no-static-depth", "--no-progress")
     assert rc == 2 and "--no-static-depth applies to --method stereo-egomotion --stereo-depth matching" in err
+    rc, _, err = cli(capsys, "solve", sim["data"], "--out", out, "--method", "egomotion", "--calib",
+                     sim["calib_dir"], "--stereo-match-window", "square", "--no-progress")
+    assert rc == 2 and "--stereo-match-window applies to --method stereo-egomotion" in err
     assert not out.exists()
