@@ -178,7 +178,7 @@ def _best(cost: np.ndarray, right_view: bool = False) -> tuple[np.ndarray, np.nd
     image, ``out[d, y, x'] = cost[d, y, x' + d]``, -1 where ``x' + d`` leaves the image): the sub-pixel
     best disparity (parabola through the best integer disparity and its neighbours), its correlation,
     and whether the best is an interior disparity. One compiled pass (numpy's ``argmax`` over the
-    disparity axis and the gathers took about 0.13 s of a 0.68 s match on a 346 x 260 pair)."""
+    disparity axis and the gathers took about 0.26 s of a 0.68 s match on a 346 x 260 pair, four calls)."""
     cost = np.ascontiguousarray(cost, dtype=np.float64)
     shape = cost.shape[1:]
     disparity, peak, inner = np.empty(shape), np.empty(shape), np.empty(shape, np.bool_)
