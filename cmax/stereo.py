@@ -49,7 +49,7 @@ Measured on the simulator's stereo sequences (``python benchmarks/stereo_depth.p
 indoor dt = 1 0.375 / 0.366 m, driving dt = 1 0.515 / 0.657 m, every case under 10 % of its mean depth,
 as are the six of held-out seeds 3 / 4 (``benchmarks/README.md``). Before them, with the 23 x 23 px
 window and square shifts (``MATCH_WINDOWS["square"]``), and with the left-right check,
-the two shift windows and the background fill (the defaults; ``benchmarks/README.md``): depth error
+the two shift windows and the background fill (the defaults then; ``benchmarks/README.md``): depth error
 at 10 m indoor dt = 4 0.380 / 0.361 m, indoor dt = 1 0.571 / 0.366 m, driving dt = 1 0.653 / 0.820 m;
 ARPE 22.9 / 5.1, 69.6 / 17.4, 10.1 / 11.3 deg. Before them, ``"scale"`` -> ``"matching"``:
 mean depth error at 10 m indoor dt = 4 3.36 -> 0.40 m / 2.03 -> 0.43 m (single windows of the old
@@ -229,7 +229,8 @@ class StereoEgomotionSolver:
     def __init__(self, left: PinholeCamera, right: PinholeCamera, right_source=None,
                  config: EgomotionConfig | None = None, speeds_m_per_s=None, blur_px: float = 1.0,
                  patch_px: int = 32, depth_method: str = "matching", max_disparity_px: int | None = None,
-                 match_radius=(7, 11), match_shift_window=((1, 11), 17), match_min_ncc: float = 0.5,
+                 match_radius=MATCH_WINDOWS["rows"][0], match_shift_window=MATCH_WINDOWS["rows"][1],
+                 match_min_ncc: float = 0.5,
                  match_lr_tolerance_px: float | None = 1.0, depth_fill: str = "background",
                  min_matched_fraction: float = 0.2, min_median_ncc: float = 0.7, refine_motion: bool = True,
                  refine_max_events: int = 30000, refine_max_iter: int = 60,
