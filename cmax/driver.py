@@ -201,7 +201,9 @@ def solve_window(solver: Callable, source: EventSource, window: Window, sensor_s
     With ``min_window_events`` > 0, a window holding fewer events is solved on the
     ``min_window_events`` events centred on it (as the learned methods read a fixed number of events
     per input, Zhu et al. 2019): the flow in px/s is then estimated over that longer time and
-    reported for the window; the record's ``num_events`` counts the events used.
+    reported for the window; the record's ``num_events`` counts the events used. A solver with
+    ``takes_reference_time`` (the stereo solver, whose depth is that of one time) is then also given the
+    window's own start as ``reference_t0_s``.
 
     Raises:
         DriverError: the window's events cannot be read or are invalid for the sensor size.
@@ -237,8 +239,12 @@ def solve_window(solver: Callable, source: EventSource, window: Window, sensor_s
     if (e0, e1) != (int(window.e0), int(window.e1)):  # solved over the events' own time span
         t0_s = min(t0_s, float(events.t[0]))
         t1_s = max(t1_s, float(np.nextafter(events.t[-1], np.inf)))
+    # a solver whose output refers to a time (the stereo solver's matched depth) is told the window's own
+    # start when it is solved on a longer span
+    reference = ({"reference_t0_s": float(window.t0_s)}
+                 if t0_s != float(window.t0_s) and getattr(solver, "takes_reference_time", False) else {})
     try:
-        result = solver(events, t0_s, t1_s, tuple(sensor_size))
+        result = solver(events, t0_s, t1_s, tuple(sensor_size), **reference)
         return result_to_record(result, window, sensor_size, n)
     except Exception as exc:  # a bad window never stops the run
         status = _one_line(f"error: {type(exc).__name__}: {exc}")

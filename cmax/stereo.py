@@ -46,7 +46,7 @@ the correlation peak is at the edge of the speed grid or not above the zero-disp
 Measured on the simulator's stereo sequences (``python benchmarks/stereo_depth.py``, 2 s of
 ``indoor_flying`` and ``outdoor_driving``, seeds 1 / 2, 16 windows each). With the row-wise windows
 (2026-12-14) and ``--min-window-events 15000``: depth error at 10 m indoor dt = 4 0.379 / 0.355 m,
-indoor dt = 1 0.375 / 0.366 m, driving dt = 1 0.515 / 0.657 m, every case under 10 % of its mean depth,
+indoor dt = 1 0.378 / 0.366 m, driving dt = 1 0.515 / 0.657 m, every case under 10 % of its mean depth,
 as are the six of held-out seeds 3 / 4 (``benchmarks/README.md``). Before them, with the 23 x 23 px
 window and square shifts (``MATCH_WINDOWS["square"]``), and with the left-right check,
 the two shift windows and the background fill (the defaults then; ``benchmarks/README.md``): depth error
@@ -343,11 +343,15 @@ class StereoEgomotionSolver:
             return src.slice_time(t0_s, t1_s)
         return src.events_between_times(t0_s, t1_s)
 
-    def __call__(self, events: Events, t0_s: float, t1_s: float, sensor_size=None) -> EgomotionResult:
+    #: ``cmax.driver`` passes ``reference_t0_s`` (a window's own start when it is solved on a longer span).
+    takes_reference_time = True
+
+    def __call__(self, events: Events, t0_s: float, t1_s: float, sensor_size=None,
+                 reference_t0_s: float | None = None) -> EgomotionResult:
         """The driver's solver interface (``cmax.driver.run_windows``)."""
         if sensor_size is not None:
             self.left.check_sensor_size(sensor_size)
-        return self.solve(events, t0_s, t1_s)
+        return self.solve(events, t0_s, t1_s, reference_t0_s=reference_t0_s)
 
     def _patch_of(self, x, y) -> np.ndarray:
         p = self.patch_px
@@ -383,8 +387,17 @@ class StereoEgomotionSolver:
         ok = (counts.reshape(gh, gw) >= self.refine_min_events) & (best >= self.refine_min_ncc)
         return np.where(ok, gamma, 1.0)
 
-    def solve(self, events: Events, t0_s: float, t1_s: float, right_events: Events | None = None) -> EgomotionResult:
+    def solve(self, events: Events, t0_s: float, t1_s: float, right_events: Events | None = None,
+              reference_t0_s: float | None = None) -> EgomotionResult:
+        """Metric egomotion and depth of the window ``[t0_s, t1_s)`` (``events`` already sliced to it; the
+        right window from ``right_events`` or the right source). The matched depth is that of the scene
+        at ``reference_t0_s`` (default ``t0_s``; in ``[t0_s, t1_s]``): ``cmax.driver`` passes a window's
+        own start when it solves the window on a longer span (``--min-window-events``), so that the depth
+        is that of the window's start, where ``cmax evaluate`` scores it."""
         start = time.perf_counter()
+        ref = float(t0_s) if reference_t0_s is None else float(reference_t0_s)
+        if not float(t0_s) <= ref <= float(t1_s):
+            raise ValueError(f"reference_t0_s {reference_t0_s!r} is outside the window [{t0_s!r}, {t1_s!r}]")
         mono = self.mono.solve(events, t0_s, t1_s)
         static = mono.status == "no_motion" and self.depth_method == "matching" and self.static_depth
         if mono.status != "ok" and not static:
@@ -394,11 +407,12 @@ class StereoEgomotionSolver:
         if len(right) < max(1, self.config.min_events):
             return mono if static else replace(mono, status="no_right_events", seconds=time.perf_counter() - start)
         duration = float(t1_s) - float(t0_s)
+        tau_ref = (ref - float(t0_s)) / duration if duration > 0 else 0.0
         flow = mono.flow_px_per_s.astype(np.float64)
         if static:
-            return self._static(mono, events, right, float(t0_s), duration, start)
+            return self._static(mono, events, right, float(t0_s), duration, start, tau_ref)
         if self.depth_method == "matching":
-            return self._matching(mono, events, right, float(t0_s), duration, flow, start)
+            return self._matching(mono, events, right, float(t0_s), duration, flow, start, tau_ref)
         return self._scale(mono, events, right, float(t0_s), duration, flow, start)
 
     def _image(self, xw, yw, pol) -> np.ndarray:
@@ -416,13 +430,15 @@ class StereoEgomotionSolver:
         dt = (tau_ref - tau) * duration
         return x + dt * sample(flow[0], x, y), y + dt * sample(flow[1], x, y), pol, x, y
 
-    def _match_depth(self, events: Events, right: Events, t0_s: float, duration: float, flow: np.ndarray):
-        """The matched metric depth of a window whose events ``flow`` (px/s, (2, H, W)) warps to its start:
-        ``(inverse_depth (H, W) 1/m, disparity (NaN: not matched), matched event pixels, extras)``, with
-        ``inverse_depth`` None where the match is not convincing (``stereo_ambiguous``)."""
+    def _match_depth(self, events: Events, right: Events, t0_s: float, duration: float, flow: np.ndarray,
+                     tau_ref: float = 0.0):
+        """The matched metric depth of a window whose events ``flow`` (px/s, (2, H, W)) warps to the
+        normalised time ``tau_ref`` (0: its start): ``(inverse_depth (H, W) 1/m, disparity (NaN: not
+        matched), matched event pixels, extras)``, with ``inverse_depth`` None where the match is not
+        convincing (``stereo_ambiguous``)."""
         h, w = self.left.sensor_size
-        lx, ly, lpol, x0, y0 = self._warped(events, flow, t0_s, duration, 0.0)
-        rx, ry, rpol, _, _ = self._warped(right, flow, t0_s, duration, 0.0)
+        lx, ly, lpol, x0, y0 = self._warped(events, flow, t0_s, duration, tau_ref)
+        rx, ry, rpol, _, _ = self._warped(right, flow, t0_s, duration, tau_ref)
         shift = self.left.cx - self.right.cx
         disparity, peak = match_disparity(self._image(lx - shift, ly, lpol), self._image(rx, ry, rpol),
                                           self.max_disparity_px, self.match_radius, self.match_shift_window,
@@ -444,7 +460,7 @@ class StereoEgomotionSolver:
         return fill_nearest(known) / (self.left.fx * self.right.baseline_m), disparity, matched, extras
 
     def _static(self, mono: EgomotionResult, events: Events, right: Events, t0_s: float, duration: float,
-                start: float) -> EgomotionResult:
+                start: float, tau_ref: float = 0.0) -> EgomotionResult:
         """A window the monocular solve calls ``no_motion``: its unwarped left and right images are
         matched. With ``refine_motion`` the motion is then refined on that depth from rest (with the
         direction search and the right window); where it lowers the loss by the monocular solve's own
@@ -452,7 +468,7 @@ class StereoEgomotionSolver:
         windows). Otherwise the velocities stay zero, status ``no_motion_depth`` (the metric depth is
         scored, the motion is not); the monocular ``no_motion`` when the match is not convincing."""
         inverse_depth, _, _, extras = self._match_depth(events, right, t0_s, duration,
-                                                        np.zeros((2, *self.left.sensor_size)))
+                                                        np.zeros((2, *self.left.sensor_size)), tau_ref)
         if inverse_depth is None:
             return replace(mono, extras={**mono.extras, **extras})
         out = replace(mono, inverse_depth=inverse_depth.astype(np.float32), metric=True, status=NO_MOTION_DEPTH)
@@ -469,9 +485,9 @@ class StereoEgomotionSolver:
         return replace(out, seconds=mono.seconds + time.perf_counter() - start, extras={**mono.extras, **extras})
 
     def _matching(self, mono: EgomotionResult, events: Events, right: Events, t0_s: float, duration: float,
-                  flow: np.ndarray, start: float) -> EgomotionResult:
+                  flow: np.ndarray, start: float, tau_ref: float = 0.0) -> EgomotionResult:
         fb = self.left.fx * self.right.baseline_m
-        inverse_depth, disparity, matched, extras = self._match_depth(events, right, t0_s, duration, flow)
+        inverse_depth, disparity, matched, extras = self._match_depth(events, right, t0_s, duration, flow, tau_ref)
         if inverse_depth is None:
             return replace(mono, status="stereo_ambiguous", seconds=time.perf_counter() - start,
                            extras={**mono.extras, **extras})

@@ -20,7 +20,8 @@ On the embedded default (no download), for each demo sequence (a small simulated
    (``OUT/figures/``);
 5. the egomotion + depth network (``learned/checkpoints/egodepth_quarter_sim.pt``) on a held-out
    half-scale drive (:data:`EGODEPTH_SEQUENCES`, the scale it was trained at), dt = 1, beside the
-   classical stereo solver (``cmax solve --method stereo-egomotion``) and ``cmax baseline``'s
+   classical stereo solver (``cmax solve --method stereo-egomotion --min-window-events 15000``) and
+   ``cmax baseline``'s
    mean-depth / mean-velocity baseline (from the training statistics kept beside the checkpoint); its
    column in the three tables;
 6. ``cmax solve`` on the bundled real DAVIS 346 recording (no ground truth; 30 ms windows, each solved
@@ -279,9 +280,11 @@ def _run_egodepth(name: str, paths: dict, out: Path, checkpoint: Path, jobs: int
     """The egomotion + depth network beside the classical stereo solver and the baseline, dt = 1."""
     runs, quiet, data = _runs_folder(out, name, paths, progress)
     results = {(METHOD_STEREO, 1): runs / "stereo_dt1.h5", (METHOD_EGODEPTH, 1): runs / "egodepth_dt1.h5"}
+    # each window on at least the 15,000 events centred on it, as the patch solver's dt = 1 (its depth is
+    # matched at the window's own start; the drive's windows hold 2,900-4,900 events)
     _cmax(["solve", data, "--dt", "1", "--method", "stereo-egomotion", "--calib", str(paths["calib"]), "--jobs",
-           str(jobs), "--out", str(results[(METHOD_STEREO, 1)]), "--overwrite", *quiet],
-          f"the stereo egomotion solver on {name}")
+           str(jobs), "--out", str(results[(METHOD_STEREO, 1)]), "--overwrite", "--min-window-events", "15000",
+           *quiet], f"the stereo egomotion solver on {name}")
     results[(METHOD_EGODEPTH, 1)].unlink(missing_ok=True)
     _cmax(["predict", "--model", "egodepth", "--checkpoint", str(checkpoint), "--data", data, "--dt", "1",
            "--out", str(results[(METHOD_EGODEPTH, 1)]), "--full-sensor", "--calib", str(paths["calib"]), *quiet],

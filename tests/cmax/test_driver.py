@@ -385,3 +385,25 @@ def test_min_window_events_solves_sparse_windows_on_centred_events():
     end = Window(float(events.t[2990]), float(events.t[2999]) + 1e-6, 2990, 3000)
     solve_window(solver, source, end, SIZE, min_events=1, min_window_events=800)
     assert seen[-1][0] == 800 and seen[-1][4] == events.t[2999]
+
+
+def test_min_window_events_gives_the_window_start_to_solvers_that_take_it():
+    events = _events(3000)
+    source = InMemorySource(events)
+    seen = []
+
+    class Timed:
+        takes_reference_time = True
+
+        def __call__(self, ev, t0_s, t1_s, sensor_size, reference_t0_s=None):
+            seen.append((t0_s, reference_t0_s))
+            return fake_solver(ev, t0_s, t1_s, sensor_size)
+
+    small = Window(float(events.t[1000]), float(events.t[1100]), 1000, 1100)
+    solve_window(Timed(), source, small, SIZE, min_events=1, min_window_events=800)
+    t0, ref = seen[-1]
+    assert ref == small.t0_s and t0 < ref  # the longer span starts earlier; the reference is the window's
+    # a window solved on its own events gets no reference (its start is the solve's)
+    big = Window(float(events.t[0]), float(events.t[2000]), 0, 2000)
+    solve_window(Timed(), source, big, SIZE, min_events=1, min_window_events=800)
+    assert seen[-1] == (big.t0_s, None)
