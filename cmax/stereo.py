@@ -390,8 +390,9 @@ class StereoEgomotionSolver:
     def solve(self, events: Events, t0_s: float, t1_s: float, right_events: Events | None = None,
               reference_t0_s: float | None = None) -> EgomotionResult:
         """Metric egomotion and depth of the window ``[t0_s, t1_s)`` (``events`` already sliced to it; the
-        right window from ``right_events`` or the right source). The matched depth is that of the scene
-        at ``reference_t0_s`` (default ``t0_s``; in ``[t0_s, t1_s]``): ``cmax.driver`` passes a window's
+        right window from ``right_events`` or the right source). The matched depth (``"matching"``; the
+        ``"scale"`` method compares the images at the window's middle) is that of the scene at
+        ``reference_t0_s`` (default ``t0_s``; in ``[t0_s, t1_s]``): ``cmax.driver`` passes a window's
         own start when it solves the window on a longer span (``--min-window-events``), so that the depth
         is that of the window's start, where ``cmax evaluate`` scores it."""
         start = time.perf_counter()
