@@ -575,20 +575,16 @@ class StereoEgomotionSolver:
             weight = self.refine_right_weight
 
         def fun(theta, grad=True):
-            if not grad:  # the value alone (the direction search's scores)
-                value = level.loss.linear_field(level.x, level.y, level.tau, level.pol, idx, wu, idx, wv, theta,
-                                                grad=False) / level.z
-                if right_view is not None:
-                    value += weight * rlevel.loss.linear_field(rlevel.x, rlevel.y, rlevel.tau, rlevel.pol, ridx,
-                                                               rwu, ridx, rwv, theta, grad=False) / rlevel.z
-                return value
-            value, grad = level.loss.linear_field(level.x, level.y, level.tau, level.pol, idx, wu, idx, wv, theta)
-            value, grad = value / level.z, grad / level.z
+            # the loss and its gradient (grad False: the value alone, for the direction search's scores)
+            left = level.loss.linear_field(level.x, level.y, level.tau, level.pol, idx, wu, idx, wv, theta, grad=grad)
+            value, gradient = (left[0] / level.z, left[1] / level.z) if grad else (left / level.z, None)
             if right_view is not None:
-                rvalue, rgrad = rlevel.loss.linear_field(rlevel.x, rlevel.y, rlevel.tau, rlevel.pol, ridx, rwu,
-                                                         ridx, rwv, theta)
-                value, grad = value + weight * rvalue / rlevel.z, grad + (weight / rlevel.z) * rgrad
-            return value, grad
+                right = rlevel.loss.linear_field(rlevel.x, rlevel.y, rlevel.tau, rlevel.pol, ridx, rwu, ridx, rwv,
+                                                 theta, grad=grad)
+                value = value + weight * (right[0] if grad else right) / rlevel.z
+                if grad:
+                    gradient = gradient + (weight / rlevel.z) * right[1]
+            return (value, gradient) if grad else value
 
         return fun, wu, wv, level
 
