@@ -443,7 +443,8 @@ def run_windows(solver: Callable, source: EventSource, windows, out: str | os.Pa
 
     if out.exists() and not overwrite:
         if not resume:
-            raise DriverError(f"{out} exists; use resume to reuse it or overwrite to replace it")
+            raise DriverError(f"{out} exists; use resume to reuse it or overwrite to replace it "
+                              "(`cmax solve --resume` / `--overwrite`)")
         try:
             done = read_result(out, load_flow=False)
         except ResultFileError as exc:

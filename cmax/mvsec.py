@@ -58,6 +58,21 @@ def _group_key(camera: str, name: str) -> str:
     return f"davis/{camera}/{name}"
 
 
+def _kind_hint(f: h5py.File) -> str:
+    """What a file that is not MVSEC event data looks like instead (for the error), or ``""``."""
+    fmt = f.attrs.get("format")
+    if isinstance(fmt, bytes):
+        fmt = fmt.decode(errors="replace")
+    if isinstance(fmt, str) and fmt:
+        return f"; the file is a {fmt!r} file (a cmax output), not MVSEC event data (*_data.hdf5)"
+    davis = f.get("davis")
+    if isinstance(davis, h5py.Group):
+        keys = {k for c in davis.values() if isinstance(c, h5py.Group) for k in c.keys()}
+        if keys & {"depth_image_rect", "depth_image_raw", "flow_dist", "pose", "odometry"} and "events" not in keys:
+            return "; it looks like an MVSEC ground-truth file (*_gt.hdf5): the events are in the *_data.hdf5 file"
+    return ""
+
+
 class MvsecData:
     """Lazy reader of one camera of an MVSEC ``<sequence>_data.hdf5`` file.
 
@@ -149,10 +164,10 @@ class MvsecData:
             if group is None or not isinstance(group, h5py.Group):
                 present = [c for c in _CAMERAS if isinstance(f.get(f"davis/{c}"), h5py.Group)]
                 raise MvsecFormatError(f"{self.path}: camera {self.camera!r} absent (missing group "
-                                       f"'davis/{self.camera}'; cameras present: {present})")
+                                       f"'davis/{self.camera}'; cameras present: {present}){_kind_hint(f)}")
             ev = group.get("events")
             if not isinstance(ev, h5py.Dataset):
-                raise self._err("events", f"missing key (group has {sorted(group.keys())})")
+                raise self._err("events", f"missing key (group has {sorted(group.keys())}){_kind_hint(f)}")
             if ev.ndim != 2 or ev.shape[1] != 4:
                 raise self._err("events", f"must have shape (N, 4) [x, y, t, p], got {ev.shape}")
             if ev.dtype.kind != "f":

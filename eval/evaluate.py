@@ -287,7 +287,8 @@ class _Inputs:
             if len(set(names.values())) > 1:
                 desc = ", ".join(f"{k} {v!r}" for k, v in names.items())
                 raise EvaluationError(f"the files name different sequences: {desc}; pass matching files "
-                                      "(or disable the name check if the files were renamed)")
+                                      "(or disable the name check, `cmax evaluate --no-name-check`, if the "
+                                      "files were renamed)")
         pred_camera = self.pred.attrs.get("camera")
         if isinstance(pred_camera, str) and pred_camera != camera:
             raise EvaluationError(f"{self.pred_path}: solved on the {pred_camera} camera, but the {camera} "

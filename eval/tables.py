@@ -270,6 +270,11 @@ class Results:
     depth: list[DepthRow]
 
 
+#: how to keep two evaluations of one method, sequence and dt apart (the duplicate-row errors)
+_RENAME = ("; give the evaluations different method names (`cmax evaluate --method NAME`, "
+           "the metrics file's 'method'), or pass only one of them")
+
+
 def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Results:
     """Gather :class:`FlowRow` / :class:`EgomotionRow` / :class:`DepthRow` from every ``metrics.json``
     found (recursively) under ``dirs``; rows keep the order in which methods are first seen.
@@ -317,7 +322,7 @@ def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Resu
                         raise TableError(f"{path}: missing key 'sequence_metrics/{key}'")
                 key = ("flow", method, seq, dt)
                 if key in seen:
-                    raise TableError(f"{path}: {method} / {seq} / dt={dt} already given by {seen[key]}")
+                    raise TableError(f"{path}: {method} / {seq} / dt={dt} already given by {seen[key]}{_RENAME}")
                 seen[key] = path
                 proto = (data.get("protocol") or {}).get("name")
                 if proto:
@@ -330,23 +335,25 @@ def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Resu
                 e = data["egomotion"]
                 key = ("ego", method, seq)
                 if key in seen:
-                    raise TableError(f"{path}: egomotion of {method} / {seq} already given by {seen[key]}")
+                    raise TableError(f"{path}: egomotion of {method} / {seq} already given by {seen[key]}{_RENAME}")
                 seen[key] = path
                 row_e = ego.setdefault(method, EgomotionRow(method, arre_norm=e.get("arre_norm")))
                 row_e.results[seq] = (float(e["arpe_deg"]), float(e["arre_rad"]))
             if "depth" in data:
                 key = ("depth", method, seq)
                 if key in seen:
-                    raise TableError(f"{path}: depth of {method} / {seq} already given by {seen[key]}")
+                    raise TableError(f"{path}: depth of {method} / {seq} already given by {seen[key]}{_RENAME}")
                 seen[key] = path
                 row_d = depth.setdefault(method, DepthRow(method))
                 row_d.results[seq] = {int(float(c)): float(v) for c, v in data["depth"].items()}
+        except TableError:
+            raise
         except (AttributeError, KeyError, TypeError, ValueError) as exc:  # a field of the wrong kind
             raise TableError(f"{path}: bad or missing field ({type(exc).__name__}: {exc})") from exc
     if len(protocols) > 1 and not allow_mixed_protocols:
         where = ", ".join(f"{p} ({f})" for p, f in protocols.items())
         raise TableError(f"flow results use different protocols: {where}; evaluate with one protocol "
-                         "or pass allow_mixed_protocols")
+                         "or pass allow_mixed_protocols (`cmax tables --allow-mixed-protocols`)")
     return Results(list(flow.values()), list(ego.values()), list(depth.values()))
 
 

@@ -43,6 +43,7 @@ import argparse
 import math
 import os
 import sys
+import warnings
 from functools import partial
 from pathlib import Path
 
@@ -84,7 +85,8 @@ def _add_solve(p: argparse.ArgumentParser) -> None:
     group.add_argument("--window-ms", type=float, default=None, metavar="MS",
                        help=".npz: window length in milliseconds (default 30)")
     group.add_argument("--window-events", type=int, default=None, metavar="N",
-                       help=".npz: windows of N events instead")
+                       help="windows of N events instead (either input: instead of the frame windows of an MVSEC "
+                            "file or the --window-ms windows of an .npz)")
     p.add_argument("--jobs", type=int, default=1, metavar="J", help="worker processes (default 1)")
     p.add_argument("--resume", action="store_true",
                    help="continue an interrupted run / reuse finished windows")
@@ -556,6 +558,11 @@ def _run_train(args) -> int:
             if len(args.teacher) != len(args.data):
                 raise CliError(f"--teacher needs one file per --data file ({len(args.data)}), got {len(args.teacher)}")
             config = dataclasses.replace(config, teacher_files=tuple(str(t) for t in args.teacher))
+            weights = [n for n in ("teacher_weight", "pose_teacher_weight") if hasattr(config, n)]
+            if not any(getattr(config, n) > 0 for n in weights):
+                raise CliError(f"--teacher is given but the config's {' and '.join(weights)} "
+                               f"{'is' if len(weights) == 1 else 'are'} 0, so the files would not be used; "
+                               "set a weight > 0 in the --config TOML (e.g. teacher_weight = 1.0)")
         if args.model == "flow":
             from learned.train import init_distributed_from_env
 
@@ -786,6 +793,12 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _format_warning(message, category, filename, lineno, line=None) -> str:
+    """A warning as the command line prints it: ``cmax: warning: ...`` on one line, without the source
+    file and line of the code that raised it."""
+    return f"cmax: warning: {' '.join(str(message).split())}\n"
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run ``cmax`` with ``argv`` (default ``sys.argv[1:]``); returns the exit status."""
     parser = build_parser()
@@ -793,6 +806,8 @@ def main(argv: list[str] | None = None) -> int:
     if getattr(args, "run", None) is None:
         parser.print_help(sys.stderr)
         return 2
+    default_format = warnings.formatwarning
+    warnings.formatwarning = _format_warning
     try:
         return int(args.run(args))
     except BrokenPipeError:
@@ -811,6 +826,8 @@ def main(argv: list[str] | None = None) -> int:
         print("cmax: interrupted; finished windows are kept, run again with --resume to continue",
               file=sys.stderr)
         return 130
+    finally:
+        warnings.formatwarning = default_format
 
 
 if __name__ == "__main__":

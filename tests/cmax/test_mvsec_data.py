@@ -280,3 +280,25 @@ def test_sensor_size_of_a_camera_without_frames(tmp_path):
                 }
             },
         )
+
+
+def test_other_kinds_of_file_are_named(tmp_path):
+    """A cmax result file or an MVSEC ground-truth file given as event data: the error says what it is."""
+    result = tmp_path / "pred.h5"
+    with h5py.File(result, "w") as f:
+        f.attrs["format"] = "cmax-result"
+        f.create_dataset("t0_s", data=np.zeros(2))
+    with pytest.raises(MvsecFormatError, match=r"camera 'left' absent .*'cmax-result' file .*not MVSEC event data"):
+        MvsecData(result).open()
+    gt = tmp_path / "seq_gt.hdf5"
+    with h5py.File(gt, "w") as f:
+        f.create_dataset("davis/left/depth_image_rect", data=np.zeros((2, H, W), np.float32))
+        f.create_dataset("davis/left/pose", data=np.zeros((2, 4, 4)))
+    with pytest.raises(MvsecFormatError, match=r"events: missing key .*ground-truth file .*_data.hdf5"):
+        MvsecData(gt).open()
+    # a data file that merely lacks its events keeps the plain message
+    path = _sequence(tmp_path)[0]
+    _edit(path, lambda f: f.__delitem__("davis/left/events"))
+    with pytest.raises(MvsecFormatError, match="missing key") as info:
+        MvsecData(path).open()
+    assert "ground-truth" not in str(info.value) and "cmax output" not in str(info.value)

@@ -114,8 +114,10 @@ def test_load_results_and_tables_from_dirs(tmp_path):
 def test_load_results_errors(tmp_path):
     write(tmp_path / "a", **flow_entry("indoor_flying1", 1, 0.6, 0.1))
     write(tmp_path / "b", **flow_entry("indoor_flying1", 1, 0.7, 0.1))
-    with pytest.raises(TableError, match="already given by"):
+    with pytest.raises(TableError, match="already given by") as info:
         load_results([tmp_path / "a", tmp_path / "b"])
+    # the duplicate is reported as itself (not as a bad field), with the way out
+    assert "bad or missing field" not in str(info.value) and "--method NAME" in str(info.value)
     write(tmp_path / "c", **flow_entry("indoor_flying2", 1, 0.7, 0.1, proto="standard"))
     with pytest.raises(TableError, match="mixes protocols"):
         load_results([tmp_path / "a", tmp_path / "c"])

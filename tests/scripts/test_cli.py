@@ -108,6 +108,33 @@ def test_help_lists_solve(capsys):
         assert flag in out
 
 
+def test_warnings_print_as_one_line(tmp_path, capsys, monkeypatch):
+    """A warning raised under a command prints as ``cmax: warning: ...``, without Python's source line; the
+    default format is restored afterwards."""
+    import warnings
+
+    import scripts.cli as cli_module
+    from eval.tables import TableError
+
+    def warn_then_fail(*args, **kwargs):
+        warnings.warn("three windows\n  differ", UserWarning, stacklevel=2)
+        raise TableError("stop here")
+
+    monkeypatch.setattr(cli_module, "load_results", warn_then_fail)
+    default = warnings.formatwarning
+    def show(message, category, filename, lineno, file=None, line=None):  # as Python's own, not pytest's capture
+        sys.stderr.write(warnings.formatwarning(message, category, filename, lineno, line))
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("always")
+        warnings.showwarning = show
+        rc = main(["tables", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "cmax: warning: three windows differ\n" in err and "cmax: error: stop here" in err
+    assert "UserWarning" not in err and "test_cli.py" not in err
+    assert warnings.formatwarning is default
+
+
 def test_module_entry_point():
     done = subprocess.run(
         [sys.executable, "-m", "scripts.cli", "--help"], cwd=ROOT, capture_output=True, text=True, timeout=120

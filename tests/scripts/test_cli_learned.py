@@ -68,6 +68,12 @@ def test_bad_input(sim, tmp_path, capsys):
     rc, _, err = cli(capsys, "train", "--data", tmp_path / "missing.hdf5", "--out", tmp_path / "r3", "--steps", 1,
                      "--no-progress")
     assert rc == 2 and "no such file" in err
+    # --teacher with the config's teacher_weight at its default 0 would be silently unused
+    cfg.write_text(TOML)
+    rc, _, err = cli(capsys, "train", "--data", sim["data"], "--out", tmp_path / "r4", "--config", cfg,
+                     "--teacher", tmp_path / "teacher.h5", "--no-progress")
+    assert rc == 2 and "teacher_weight" in err and "would not be used" in err
+    assert not (tmp_path / "r4" / "checkpoint.pt").exists()
     junk = tmp_path / "c.pt"
     junk.write_text("x")
     rc, _, err = cli(capsys, "predict", "--checkpoint", junk, "--data", sim["data"], "--dt", 4, "--out",
