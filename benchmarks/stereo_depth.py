@@ -23,21 +23,16 @@ own events, as always); their files are named ``..._mweN.h5``.
 from __future__ import annotations
 
 import argparse
-import contextlib
-import io
-import json
-import time
 from pathlib import Path
 
 import numpy as np
+from _cases import sequence, solve_and_evaluate
 
 from cmax.mvsec import MvsecData
 from cmax.result_file import read_result
 from cmax.stereo import DEPTH_METHODS, NO_MOTION_DEPTH
 from eval.metrics import event_count_image
 from eval.mvsec_gt import MvsecGT
-from eval.simulator import simulate
-from scripts.cli import main as cli
 
 __all__ = ["main", "mean_gt_depth"]
 
@@ -84,26 +79,14 @@ def main(argv=None) -> int:
         scene, dt = case.split(":")
         dt = int(dt)
         name = f"sim_{scene}_s{args.seed}"
-        if not (out / f"{name}_data.hdf5").exists():
-            simulate(scene, out, duration_s=args.duration, seed=args.seed, progress=False)
-        data, gt, calib = (str(out / f"{name}_{k}") for k in ("data.hdf5", "gt.hdf5", "calib"))
+        data, gt, calib = sequence(out, scene, args.seed, args.duration)
         errors, arpes, arres, secs, frames = [], [], [], [], []
         for method in DEPTH_METHODS:
             pred = out / f"{name}_dt{dt}_{method}{tag}.h5"
-            t = time.perf_counter()
-            with contextlib.redirect_stdout(io.StringIO()):
-                rc = cli(["solve", data, "--out", str(pred), "--method", "stereo-egomotion", "--calib", calib,
-                          "--dt", str(dt), "--frame-step", "4", "--stereo-depth", method, "--no-progress",
-                          "--overwrite", "--min-window-events", str(args.min_window_events)])
-                if rc != 0:
-                    raise SystemExit(f"cmax solve failed on {case} ({method})")
-                n = len(MvsecData(data, "left").frame_windows(dt, 4))
-                secs.append((time.perf_counter() - t) / max(1, n))
-                rc = cli(["evaluate", "--data", data, "--gt", gt, "--pred", str(pred), "--dt", str(dt), "--out",
-                          str(pred.with_suffix("")) + "_eval", "--no-progress", "--all-windows", "--figures", "0"])
-                if rc != 0:
-                    raise SystemExit(f"cmax evaluate failed on {case} ({method})")
-            m = json.loads((Path(str(pred.with_suffix("")) + "_eval") / "metrics.json").read_text())
+            m, seconds = solve_and_evaluate(data, gt, pred, dt, [
+                "--method", "stereo-egomotion", "--calib", calib, "--frame-step", 4, "--stereo-depth", method,
+                "--min-window-events", args.min_window_events])
+            secs.append(seconds / max(1, len(MvsecData(data, "left").frame_windows(dt, 4))))
             errors.append(m.get("depth", {}).get("10", float("nan")))
             frames.append(m.get("depth_details", {}).get("per_threshold", {}).get("10", {}).get("n_frames", 0))
             arpes.append(m.get("egomotion", {}).get("arpe_deg", float("nan")))

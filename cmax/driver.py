@@ -448,14 +448,15 @@ def run_windows(solver: Callable, source: EventSource, windows, out: str | os.Pa
         try:
             done = read_result(out, load_flow=False)
         except ResultFileError as exc:
-            raise DriverError(f"{out} exists but cannot be read ({exc}); use overwrite") from exc
+            raise DriverError(f"{out} exists but cannot be read ({exc}); use overwrite "
+                              "(`cmax solve --overwrite`)") from exc
         old = {"attrs": done.attrs, "sensor_size": list(done.sensor_size),
                "windows": [[a, b] for a, b in zip(done.t0_s.tolist(), done.t1_s.tolist(), strict=True)]}
         new = {"attrs": attrs, "sensor_size": list(sensor_size),
                "windows": [[w.t0_s, w.t1_s] for w in windows]}
         if old != new:
             raise DriverError(f"{out} exists and was made with other windows or settings (differences: "
-                              f"{_mismatch(old, new)}); use overwrite")
+                              f"{_mismatch(old, new)}); use overwrite (`cmax solve --overwrite`)")
         if parts.exists() and not keep_parts:
             shutil.rmtree(parts)
         return RunReport(out, len(windows), 0, len(windows), time.perf_counter() - start)
@@ -466,15 +467,16 @@ def run_windows(solver: Callable, source: EventSource, windows, out: str | os.Pa
             shutil.rmtree(parts)
         elif not resume:
             raise DriverError(f"{parts} holds parts of an unfinished run; use resume to continue it or "
-                              "overwrite to start again")
+                              "overwrite to start again (`cmax solve --resume` / `--overwrite`)")
         else:
             try:
                 old = json.loads(manifest_path.read_text())
             except (OSError, ValueError) as exc:
-                raise DriverError(f"{manifest_path}: cannot read ({exc}); use overwrite") from exc
+                raise DriverError(f"{manifest_path}: cannot read ({exc}); use overwrite "
+                                  "(`cmax solve --overwrite`)") from exc
             if old != manifest:
                 raise DriverError(f"{parts} holds parts made with other windows or settings (differences: "
-                                  f"{_mismatch(old, manifest)}); use overwrite")
+                                  f"{_mismatch(old, manifest)}); use overwrite (`cmax solve --overwrite`)")
     if not parts.exists():
         parts.mkdir(parents=True)
         write_text_atomic(manifest_path, json.dumps(manifest))

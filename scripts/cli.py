@@ -20,6 +20,8 @@ entry. Errors from bad input print one line ``cmax: error: ...`` and exit with s
 ``--stereo-right-weight W`` the right window's weight in its motion refinement (default 1; 0: left only);
 ``--no-static-depth`` leaves its windows without motion without depth (default: ``no_motion_depth``);
 ``--stereo-match-window rows|square`` its matching windows (:data:`cmax.stereo.MATCH_WINDOWS`; default rows).
+``--set FIELD=VALUE`` (repeatable) sets any field of the method's config (``PatchFlowConfig`` /
+``EgomotionConfig``), the value a Python literal; it is recorded in the result file's solver settings.
 
 ``cmax evaluate --data D --gt G --pred RESULT.h5 --dt 1|4 [--protocol evflownet|standard] --out DIR``
 scores a result file against MVSEC ground truth (:func:`eval.evaluate.evaluate_flow`): writes
@@ -40,6 +42,8 @@ RESULT.h5`` writes its flow as a result file (:func:`learned.predict.predict`) f
 from __future__ import annotations
 
 import argparse
+import ast
+import dataclasses
 import math
 import os
 import sys
@@ -125,6 +129,11 @@ def _add_solve(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-static-depth", action="store_true",
                    help="stereo-egomotion (matching): leave the windows without motion (no_motion) without depth "
                         "(default: the matched depth of their unwarped events, status no_motion_depth)")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", dest="settings",
+                   help="a solver setting, repeatable: a field of the method's config (cmax.patch_flow."
+                        "PatchFlowConfig for --method patch, cmax.egomotion.EgomotionConfig for the others), "
+                        "the value a Python literal, e.g. --set eps=0.02 --set 'rigid_max_iter=(50, 30)'; "
+                        "applied after the other options, recorded in the result's solver settings")
     p.add_argument("--stereo-match-window", choices=tuple(MATCH_WINDOWS), default=None,
                    help="stereo-egomotion (matching): the stereo matching windows; rows (default: 15 x 23 px, the "
                         "first shiftable window moving along the row only) or square (23 x 23 px, square shifts "
@@ -144,6 +153,43 @@ def _camchain_path(calib: str) -> Path:
         raise CliError(f"--calib: {exc}") from exc
 
 
+def _with_settings(config, settings):
+    """``config`` (a frozen config dataclass) with the ``--set FIELD=VALUE`` items applied (CliError naming
+    the item for an unknown field, a value that is not a Python literal, or one the config rejects)."""
+    if not settings:
+        return config
+    fields = {f.name: f for f in dataclasses.fields(config)}
+    changes = {}
+    for item in settings:
+        name, sep, text = item.partition("=")
+        name = name.strip()
+        if not sep or not name:
+            raise CliError(f"--set {item!r}: expected FIELD=VALUE")
+        if name not in fields:
+            raise CliError(f"--set {item!r}: {type(config).__name__} has no field {name!r}; its fields: "
+                           f"{', '.join(sorted(fields))}")
+        default = getattr(config, name)
+        try:
+            value = ast.literal_eval(text.strip())
+        except (ValueError, SyntaxError):
+            if not isinstance(default, str):
+                raise CliError(f"--set {item!r}: {text!r} is not a Python literal "
+                               f"(the field's current value is {default!r})") from None
+            value = text.strip()  # a bare word for a text field: --set rigid_init=sweep
+        if isinstance(default, tuple) and isinstance(value, list):
+            value = tuple(value)
+        if isinstance(default, float) and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        if type(value) is not type(default) and not (isinstance(default, tuple) and isinstance(value, tuple)):
+            raise CliError(f"--set {item!r}: {name} takes a {type(default).__name__} (now {default!r}), "
+                           f"got {type(value).__name__}")
+        changes[name] = value
+    try:
+        return dataclasses.replace(config, **changes)
+    except (ValueError, TypeError) as exc:
+        raise CliError(f"--set: {exc}") from exc
+
+
 def _egomotion_solver(args, source):
     """(solver, attrs) of an egomotion ``--method``; checks the calibration against the events."""
     from cmax.camera import CameraError, PinholeCamera
@@ -161,6 +207,7 @@ def _egomotion_solver(args, source):
         cam = PinholeCamera.from_calibration(stereo.right if camera_name == "right" else stereo.left)
         cam.check_sensor_size(source.sensor_size)
         config = EgomotionConfig() if args.rigid_init is None else EgomotionConfig(rigid_init=args.rigid_init)
+        config = _with_settings(config, args.settings)
         attrs = {"solver": config.to_attrs(), "calibration_file": str(path.resolve())}
         if args.method == "rotation":
             solver = RotationSolver(cam, config)
@@ -291,7 +338,7 @@ def _run_solve(args) -> int:
     if note:
         print(f"cmax: note: {note}", file=sys.stderr)
     if args.method == "patch":
-        config = PatchFlowConfig(patch_size=int(args.patch_size))
+        config = _with_settings(PatchFlowConfig(patch_size=int(args.patch_size)), args.settings)
         solver = partial(solve_patch_flow, config=config)
         if args.flicker_filter:
             from cmax.flicker import FlickerFiltered
@@ -521,7 +568,6 @@ def _add_train(p: argparse.ArgumentParser) -> None:
 
 
 def _run_train(args) -> int:
-    import dataclasses
     import json
 
     from learned.train import CheckpointError, TrainConfig, TrainingError, train

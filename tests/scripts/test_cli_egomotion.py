@@ -127,3 +127,41 @@ def test_bad_input(sim, tmp_path, capsys):
                      sim["calib_dir"], "--stereo-match-window", "square", "--no-progress")
     assert rc == 2 and "--stereo-match-window applies to --method stereo-egomotion" in err
     assert not out.exists()
+
+
+def test_set_changes_the_solver_and_is_recorded(sim, tmp_path, capsys):
+    """``--set FIELD=VALUE``: any config field, recorded in the result's solver settings, and the solve
+    really runs with it (a rotation solve capped at one iteration per level differs from the default)."""
+    base, capped = tmp_path / "base.h5", tmp_path / "capped.h5"
+    common = ["--method", "rotation", "--calib", sim["calib_dir"], "--no-progress", "--frame-step", 3]
+    rc, _, err = cli(capsys, "solve", sim["data"], "--out", base, *common)
+    assert rc == 0, err
+    rc, _, err = cli(capsys, "solve", sim["data"], "--out", capped, *common, "--set", "max_iter=(1, 1)",
+                     "--set", "search_steps=0", "--set", "rigid_init=sweep")
+    assert rc == 0, err
+    a, b = read_result(base, load_flow=False), read_result(capped, load_flow=False)
+    assert list(b.attrs["solver"]["max_iter"]) == [1, 1] and b.attrs["solver"]["search_steps"] == 0
+    assert b.attrs["solver"]["rigid_init"] == "sweep" and list(a.attrs["solver"]["max_iter"]) == [30, 8]
+    assert np.all(b.iterations <= 2) and not np.allclose(a.extras["angular_velocity_rad_per_s"],
+                                                         b.extras["angular_velocity_rad_per_s"])
+    # the patch solver's config takes it too
+    patch = tmp_path / "patch.h5"
+    rc, _, err = cli(capsys, "solve", sim["data"], "--out", patch, "--no-progress", "--frame-step", 3,
+                     "--set", "eps=0.02")
+    assert rc == 0, err
+    assert read_result(patch, load_flow=False).attrs["solver"]["eps"] == 0.02
+
+
+@pytest.mark.parametrize(("item", "message"), [
+    ("nofield=1", "EgomotionConfig has no field 'nofield'; its fields: "),
+    ("eps", "expected FIELD=VALUE"),
+    ("eps=abc", "'abc' is not a Python literal"),
+    ("rigid_max_iter=5", "rigid_max_iter takes a tuple"),
+    ("max_iter=(30,)", "need one entry per level"),
+    ("eps=-1", "must be >= 0"),
+])
+def test_set_bad_items(sim, tmp_path, capsys, item, message):
+    out = tmp_path / "bad.h5"
+    rc, _, err = cli(capsys, "solve", sim["data"], "--out", out, "--method", "egomotion", "--calib",
+                     sim["calib_dir"], "--no-progress", "--set", item)
+    assert rc == 2 and message in err and not out.exists()

@@ -1,0 +1,50 @@
+"""Shared helpers of the accuracy scripts that solve simulated cases end to end (``stereo_depth.py``,
+``egomotion_accuracy.py``): the simulated sequence of a case, and one ``cmax solve`` + ``cmax evaluate
+--all-windows`` of it, in process."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import time
+from pathlib import Path
+
+from eval.simulator import simulate
+from scripts.cli import main as cli
+
+__all__ = ["sequence", "solve_and_evaluate"]
+
+
+def sequence(out: Path, scene: str, seed: int, duration_s: float) -> tuple[str, str, str]:
+    """(data, GT, calibration folder) of ``sim_{scene}_s{seed}`` in ``out`` (``cmax simulate``'s names,
+    both cameras, full DAVIS 346 resolution), simulated first when ``out`` does not hold it yet."""
+    name = f"sim_{scene}_s{seed}"
+    if not (out / f"{name}_data.hdf5").exists():
+        simulate(scene, out, duration_s=duration_s, seed=seed, progress=False)
+    return tuple(str(out / f"{name}_{k}") for k in ("data.hdf5", "gt.hdf5", "calib"))
+
+
+def solve_and_evaluate(data: str, gt: str, pred: Path, dt: int, solve_args,
+                       allow_unscored: bool = False) -> tuple[dict, float]:
+    """``cmax solve DATA --out PRED --dt DT --overwrite --no-progress *solve_args``, then ``cmax evaluate
+    --all-windows`` of it into ``PRED`` without its suffix + ``_eval``: (its metrics.json, the solve's wall
+    seconds). SystemExit naming the case where either command fails; with ``allow_unscored``, an
+    evaluation that could score no window (every window flagged) returns its metrics.json all the same
+    (without ``sequence_metrics``)."""
+    t = time.perf_counter()
+    with contextlib.redirect_stdout(io.StringIO()):
+        if cli(["solve", data, "--out", str(pred), "--dt", str(dt), "--overwrite", "--no-progress",
+                *map(str, solve_args)]) != 0:
+            raise SystemExit(f"cmax solve failed on {pred.name}")
+        seconds = time.perf_counter() - t
+        ev = Path(str(pred.with_suffix("")) + "_eval")
+        rc = cli(["evaluate", "--data", data, "--gt", gt, "--pred", str(pred), "--dt", str(dt), "--out", str(ev),
+                  "--no-progress", "--all-windows", "--figures", "0"])
+    metrics = ev / "metrics.json"
+    if rc != 0:
+        unscored = rc == 1 and allow_unscored and metrics.is_file() and \
+            "sequence_metrics" not in json.loads(metrics.read_text())
+        if not unscored:
+            raise SystemExit(f"cmax evaluate failed on {pred.name}")
+    return json.loads(metrics.read_text()), seconds

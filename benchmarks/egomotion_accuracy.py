@@ -1,0 +1,111 @@
+"""ARPE / ARRE / flow AEE of ``cmax solve --method rotation|egomotion|stereo-egomotion`` on simulated cases.
+
+Usage::
+
+    python benchmarks/egomotion_accuracy.py [--method egomotion] [--seeds 1 2] [--out DIR] [--duration 2]
+        [--cases indoor_flying:4 indoor_flying:1 outdoor_driving:4 outdoor_driving:1]
+        [--set FIELD=VALUE ...] [--min-window-events N] [--tag TAG]
+
+For each seed and case ``SCENE:DT`` it simulates ``SCENE`` (``cmax simulate``, both cameras, full DAVIS 346
+resolution, ``--duration`` s; reused when ``DIR`` already holds it, under the names that
+``stereo_depth.py`` uses too), solves every 4th window of ``DT`` frames with ``cmax solve --method M``
+(``--set`` and ``--min-window-events`` passed on), scores it with ``cmax evaluate --all-windows``, and
+prints one row per case: windows ``ok``, ARPE (deg), ARRE (rad), flow AEE (px; ``nan`` where every
+window was flagged, so that none could be scored) and the solve's seconds per window (wall time, for
+scale only: an accuracy tool, not a speed benchmark); then the mean of each column per seed and over
+everything.
+
+Why it exists: the monocular 6-DoF solve moves by several degrees on single cases with any change to its
+start (``benchmarks/README.md``), so a change is only worth keeping when it helps on held-out seeds too.
+Compare a variant with the default on the same seeds (``--set`` for any solver setting, ``--tag`` to keep
+the files apart), then check it on other seeds (``--seeds 3 4``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+from pathlib import Path
+
+import numpy as np
+from _cases import sequence, solve_and_evaluate
+
+from cmax.mvsec import MvsecData
+from cmax.result_file import read_result
+
+__all__ = ["main"]
+
+METHODS = ("rotation", "egomotion", "stereo-egomotion")
+FRAME_STEP = 4
+
+
+def _mean(values: np.ndarray) -> float:
+    """Mean of the finite values (NaN where there are none: the rotation method has no ARPE)."""
+    finite = values[np.isfinite(values)]
+    return float(finite.mean()) if finite.size else float("nan")
+
+
+def _row(values) -> str:
+    return "| " + " | ".join(values) + " |"
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--method", choices=METHODS, default="egomotion")
+    p.add_argument("--seeds", type=int, nargs="+", default=[1, 2])
+    p.add_argument("--cases", nargs="+",
+                   default=["indoor_flying:4", "indoor_flying:1", "outdoor_driving:4", "outdoor_driving:1"])
+    p.add_argument("--out", default="egomotion_runs", help="folder for the simulations and results")
+    p.add_argument("--duration", type=float, default=2.0)
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", dest="settings",
+                   help="cmax solve's --set (repeatable)")
+    p.add_argument("--min-window-events", type=int, default=0, metavar="N",
+                   help="cmax solve's --min-window-events (default 0: off)")
+    p.add_argument("--tag", default="", help="added to the result files' names (to keep variants apart)")
+    args = p.parse_args(argv)
+    if args.min_window_events < 0:
+        raise SystemExit(f"--min-window-events must be >= 0, got {args.min_window_events}")
+    if args.tag and not re.fullmatch(r"[A-Za-z0-9_.-]+", args.tag):
+        raise SystemExit(f"--tag must be letters, digits, '_', '.' or '-', got {args.tag!r}")
+    cases = []
+    for case in args.cases:
+        scene, sep, dt = case.partition(":")
+        if not sep or dt not in ("1", "4"):
+            raise SystemExit(f"--cases: {case!r} is not SCENE:DT with DT 1 or 4")
+        cases.append((scene, int(dt)))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    solve_args = ["--method", args.method, "--frame-step", FRAME_STEP, "--min-window-events", args.min_window_events]
+    for item in args.settings:
+        solve_args += ["--set", item]
+    tag = f"_{args.tag}" if args.tag else ""
+    print(f"cmax solve --method {args.method} " + " ".join(f"--set {s!r}" for s in args.settings)
+          + (f" --min-window-events {args.min_window_events}" if args.min_window_events else ""))
+    print(_row(["seed", "case", "windows ok", "ARPE deg", "ARRE rad", "flow AEE px", "s / window"]))
+    print("|" + "---|" * 7)
+    table = []  # (seed, ARPE, ARRE, AEE)
+    for seed in args.seeds:
+        for scene, dt in cases:
+            data, gt, calib = sequence(out, scene, seed, args.duration)
+            pred = out / f"sim_{scene}_s{seed}_dt{dt}_{args.method}{tag}.h5"
+            m, seconds = solve_and_evaluate(data, gt, pred, dt, [*solve_args, "--calib", calib], allow_unscored=True)
+            status = read_result(pred, load_flow=False).status
+            windows = len(MvsecData(data, "left").frame_windows(dt, FRAME_STEP))
+            key = "rotation" if args.method == "rotation" else "egomotion"
+            e = m.get(key, {})
+            arpe = float(e.get("arpe_deg", float("nan")))
+            arre = float(e.get("arre_rad", float("nan")))
+            aee = float(m.get("sequence_metrics", {}).get("aee", float("nan")))  # NaN: no window scored
+            table.append((seed, arpe, arre, aee))
+            print(_row([str(seed), f"{scene} dt = {dt}", f"{sum(s == 'ok' for s in status)} / {len(status)}",
+                        f"{arpe:.2f}", f"{arre:.4f}", f"{aee:.3f}", f"{seconds / max(1, windows):.2f}"]), flush=True)
+    rows = np.array([t[1:] for t in table], dtype=float)
+    seeds = np.array([t[0] for t in table])
+    for label, keep in [*((f"mean, seed {s}", seeds == s) for s in args.seeds), ("mean", seeds == seeds)]:
+        mean = [_mean(rows[keep, j]) for j in range(3)]
+        print(_row([label, "", "", f"{mean[0]:.2f}", f"{mean[1]:.4f}", f"{mean[2]:.3f}", ""]))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,61 @@
+"""benchmarks/egomotion_accuracy.py: the per-case ARPE / ARRE / AEE table, its means and its options."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+from cmax.result_file import read_result
+from tests.learned._egodepth_data import small_stereo_sequence
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
+from egomotion_accuracy import main  # noqa: E402
+
+
+def _rows(text: str, start: str) -> list[list[str]]:
+    return [[c.strip() for c in line.strip("|").split("|")] for line in text.splitlines() if line.startswith(start)]
+
+
+@pytest.fixture(scope="module")
+def folder(tmp_path_factory):
+    # a small quarter-scale drive under the script's own name for it (reused, not simulated again)
+    out = tmp_path_factory.mktemp("ego")
+    assert Path(small_stereo_sequence(out, duration_s=0.5, seed=1)["data"]).name == "sim_outdoor_driving_s1_data.hdf5"
+    return out
+
+
+def test_rows_means_and_settings(folder, capsys):
+    assert main(["--out", str(folder), "--seeds", "1", "--cases", "outdoor_driving:4", "outdoor_driving:1",
+                 "--set", "rigid_init=sweep", "--tag", "sweep"]) == 0
+    out = capsys.readouterr().out
+    rows = _rows(out, "| 1 |")
+    assert [r[1] for r in rows] == ["outdoor_driving dt = 4", "outdoor_driving dt = 1"]
+    # dt = 1 on this small, slow drive: every window is flagged no_motion, so nothing is scored (nan)
+    assert rows[1][2] == "0 / 4" and rows[1][3] == rows[1][5] == "nan"
+    arpe = float(rows[0][3])
+    assert 0 <= arpe <= 180 and rows[0][2] != "0 / 4"
+    mean = _rows(out, "| mean |")[0]  # over the scored cases only
+    assert float(mean[3]) == pytest.approx(arpe, abs=0.006)
+    res = read_result(folder / "sim_outdoor_driving_s1_dt4_egomotion_sweep.h5", load_flow=False)
+    assert res.attrs["solver"]["rigid_init"] == "sweep" and res.attrs["method"] == "egomotion"
+    assert (folder / "sim_outdoor_driving_s1_dt4_egomotion_sweep_eval" / "metrics.json").is_file()
+
+
+def test_rotation_has_no_arpe(folder, capsys):
+    assert main(["--out", str(folder), "--seeds", "1", "--cases", "outdoor_driving:4", "--method", "rotation"]) == 0
+    out = capsys.readouterr().out
+    row = _rows(out, "| 1 |")[0]
+    assert row[3] == "nan" and 0 <= float(row[4]) < 1
+    assert _rows(out, "| mean |")[0][3] == "nan"
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["--cases", "indoor_flying:2"], "is not SCENE:DT"),
+    (["--min-window-events", "-1"], "--min-window-events must be >= 0"),
+    (["--tag", "a/b"], "--tag must be"),
+])
+def test_bad_options(tmp_path, argv, message):
+    with pytest.raises(SystemExit, match=message):
+        main(["--out", str(tmp_path), *argv])
