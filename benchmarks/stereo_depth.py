@@ -4,7 +4,8 @@ Usage::
 
     python benchmarks/stereo_depth.py [--out DIR] [--duration 2] [--seed 1]
                                       [--cases indoor_flying:4 indoor_flying:1 outdoor_driving:1]
-                                      [--min-window-events N]
+                                      [--min-window-events N] [--methods matching scale]
+                                      [--set FIELD=VALUE ...] [--tag TAG]
 
 For each case ``SCENE:DT`` it simulates ``SCENE`` (``cmax simulate``, both cameras, full DAVIS 346
 resolution; reused when ``DIR`` already holds it), solves its windows of ``DT`` frames
@@ -17,12 +18,15 @@ the depth frames ``cmax evaluate`` uses, of the windows the matching solve score
 (10 % of that mean), ARPE and ARRE, and the solver's seconds per window (wall time, for scale only: an accuracy
 tool, not a speed benchmark). ``--min-window-events N``: the solves get ``cmax solve``'s option of that
 name (a window with fewer events is solved on the N events centred on it; its depth is scored at its
-own events, as always); their files are named ``..._mweN.h5``.
+own events, as always); their files are named ``..._mweN.h5``. ``--methods``: only these depth methods.
+``--set``: ``cmax solve``'s (any solver setting, recorded in the files); ``--tag``: added to the files'
+names, to keep a variant's files apart from the default's.
 """
 
 from __future__ import annotations
 
 import argparse
+import re
 from pathlib import Path
 
 import numpy as np
@@ -65,34 +69,45 @@ def main(argv=None) -> int:
     p.add_argument("--cases", nargs="+", default=["indoor_flying:4", "indoor_flying:1", "outdoor_driving:1"])
     p.add_argument("--min-window-events", type=int, default=0, metavar="N",
                    help="cmax solve's --min-window-events (default 0: off)")
+    p.add_argument("--methods", nargs="+", choices=DEPTH_METHODS, default=list(DEPTH_METHODS),
+                   help="the --stereo-depth methods to run (default: all; the GT mean is measured on "
+                        "matching's windows when it runs, else on the first method's)")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", dest="settings",
+                   help="cmax solve's --set (repeatable)")
+    p.add_argument("--tag", default="", help="added to the result files' names (to keep variants apart)")
     args = p.parse_args(argv)
     if args.min_window_events < 0:
         raise SystemExit(f"--min-window-events must be >= 0, got {args.min_window_events}")
-    tag = f"_mwe{args.min_window_events}" if args.min_window_events else ""
+    if args.tag and not re.fullmatch(r"[A-Za-z0-9_.-]+", args.tag):
+        raise SystemExit(f"--tag must be letters, digits, '_', '.' or '-', got {args.tag!r}")
+    methods = list(dict.fromkeys(args.methods))
+    tag = (f"_mwe{args.min_window_events}" if args.min_window_events else "") + (f"_{args.tag}" if args.tag else "")
+    extra = [a for item in args.settings for a in ("--set", item)]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    cols = ([f"{m}: depth error at 10 m" for m in DEPTH_METHODS] + [f"{m}: ARPE / ARRE" for m in DEPTH_METHODS]
-            + [f"{m}: s/window" for m in DEPTH_METHODS])
+    cols = ([f"{m}: depth error at 10 m" for m in methods] + [f"{m}: ARPE / ARRE" for m in methods]
+            + [f"{m}: s/window" for m in methods])
     print("| case | mean GT depth < 10 m | 10 % bar | " + " | ".join(cols) + " |")
-    print("|" + "---|" * (3 + 3 * len(DEPTH_METHODS)))
+    print("|" + "---|" * (3 + 3 * len(methods)))
     for case in args.cases:
         scene, dt = case.split(":")
         dt = int(dt)
         name = f"sim_{scene}_s{args.seed}"
         data, gt, calib = sequence(out, scene, args.seed, args.duration)
         errors, arpes, arres, secs, frames = [], [], [], [], []
-        for method in DEPTH_METHODS:
+        for method in methods:
             pred = out / f"{name}_dt{dt}_{method}{tag}.h5"
             m, seconds = solve_and_evaluate(data, gt, pred, dt, [
                 "--method", "stereo-egomotion", "--calib", calib, "--frame-step", 4, "--stereo-depth", method,
-                "--min-window-events", args.min_window_events])
+                "--min-window-events", args.min_window_events, *extra])
             secs.append(seconds / max(1, len(MvsecData(data, "left").frame_windows(dt, 4))))
             errors.append(m.get("depth", {}).get("10", float("nan")))
             frames.append(m.get("depth_details", {}).get("per_threshold", {}).get("10", {}).get("n_frames", 0))
             arpes.append(m.get("egomotion", {}).get("arpe_deg", float("nan")))
             arres.append(m.get("egomotion", {}).get("arre_rad", float("nan")))
         # over the windows the matching solve's depth is scored on (status ok or no_motion_depth)
-        status = np.array(read_result(out / f"{name}_dt{dt}_matching{tag}.h5", load_flow=False).status)
+        first = "matching" if "matching" in methods else methods[0]
+        status = np.array(read_result(out / f"{name}_dt{dt}_{first}{tag}.h5", load_flow=False).status)
         ok = np.flatnonzero(np.isin(status, ["ok", NO_MOTION_DEPTH]))
         mean = mean_gt_depth(data, gt, dt, 4, ok) if ok.size else float("nan")
         cells = ([f"{e:.3f} m ({n} windows)" for e, n in zip(errors, frames, strict=True)]
