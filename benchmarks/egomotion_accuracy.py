@@ -18,17 +18,17 @@ everything.
 Why it exists: the monocular 6-DoF solve moves by several degrees on single cases with any change to its
 start (``benchmarks/README.md``), so a change is only worth keeping when it helps on held-out seeds too.
 Compare a variant with the default on the same seeds (``--set`` for any solver setting, ``--tag`` to keep
-the files apart), then check it on other seeds (``--seeds 3 4``).
+the files apart; ``--min-window-events N`` names them ``..._mweN``), then check it on other seeds
+(``--seeds 3 4``).
 """
 
 from __future__ import annotations
 
 import argparse
-import re
 from pathlib import Path
 
 import numpy as np
-from _cases import sequence, solve_and_evaluate
+from _cases import add_variant_options, sequence, solve_and_evaluate, variant
 
 from cmax.mvsec import MvsecData
 from cmax.result_file import read_result
@@ -57,16 +57,9 @@ def main(argv=None) -> int:
                    default=["indoor_flying:4", "indoor_flying:1", "outdoor_driving:4", "outdoor_driving:1"])
     p.add_argument("--out", default="egomotion_runs", help="folder for the simulations and results")
     p.add_argument("--duration", type=float, default=2.0)
-    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", dest="settings",
-                   help="cmax solve's --set (repeatable)")
-    p.add_argument("--min-window-events", type=int, default=0, metavar="N",
-                   help="cmax solve's --min-window-events (default 0: off)")
-    p.add_argument("--tag", default="", help="added to the result files' names (to keep variants apart)")
+    add_variant_options(p)
     args = p.parse_args(argv)
-    if args.min_window_events < 0:
-        raise SystemExit(f"--min-window-events must be >= 0, got {args.min_window_events}")
-    if args.tag and not re.fullmatch(r"[A-Za-z0-9_.-]+", args.tag):
-        raise SystemExit(f"--tag must be letters, digits, '_', '.' or '-', got {args.tag!r}")
+    extra, tag = variant(args)
     cases = []
     for case in args.cases:
         scene, sep, dt = case.partition(":")
@@ -75,10 +68,7 @@ def main(argv=None) -> int:
         cases.append((scene, int(dt)))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    solve_args = ["--method", args.method, "--frame-step", FRAME_STEP, "--min-window-events", args.min_window_events]
-    for item in args.settings:
-        solve_args += ["--set", item]
-    tag = f"_{args.tag}" if args.tag else ""
+    solve_args = ["--method", args.method, "--frame-step", FRAME_STEP, *extra]
     print(f"cmax solve --method {args.method} " + " ".join(f"--set {s!r}" for s in args.settings)
           + (f" --min-window-events {args.min_window_events}" if args.min_window_events else ""))
     print(_row(["seed", "case", "windows ok", "ARPE deg", "ARRE rad", "flow AEE px", "s / window"]))

@@ -26,11 +26,10 @@ names, to keep a variant's files apart from the default's.
 from __future__ import annotations
 
 import argparse
-import re
 from pathlib import Path
 
 import numpy as np
-from _cases import sequence, solve_and_evaluate
+from _cases import add_variant_options, sequence, solve_and_evaluate, variant
 
 from cmax.mvsec import MvsecData
 from cmax.result_file import read_result
@@ -67,22 +66,13 @@ def main(argv=None) -> int:
     p.add_argument("--duration", type=float, default=2.0)
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--cases", nargs="+", default=["indoor_flying:4", "indoor_flying:1", "outdoor_driving:1"])
-    p.add_argument("--min-window-events", type=int, default=0, metavar="N",
-                   help="cmax solve's --min-window-events (default 0: off)")
     p.add_argument("--methods", nargs="+", choices=DEPTH_METHODS, default=list(DEPTH_METHODS),
                    help="the --stereo-depth methods to run (default: all; the GT mean is measured on "
                         "matching's windows when it runs, else on the first method's)")
-    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", dest="settings",
-                   help="cmax solve's --set (repeatable)")
-    p.add_argument("--tag", default="", help="added to the result files' names (to keep variants apart)")
+    add_variant_options(p)
     args = p.parse_args(argv)
-    if args.min_window_events < 0:
-        raise SystemExit(f"--min-window-events must be >= 0, got {args.min_window_events}")
-    if args.tag and not re.fullmatch(r"[A-Za-z0-9_.-]+", args.tag):
-        raise SystemExit(f"--tag must be letters, digits, '_', '.' or '-', got {args.tag!r}")
+    extra, tag = variant(args)
     methods = list(dict.fromkeys(args.methods))
-    tag = (f"_mwe{args.min_window_events}" if args.min_window_events else "") + (f"_{args.tag}" if args.tag else "")
-    extra = [a for item in args.settings for a in ("--set", item)]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     cols = ([f"{m}: depth error at 10 m" for m in methods] + [f"{m}: ARPE / ARRE" for m in methods]
@@ -99,7 +89,7 @@ def main(argv=None) -> int:
             pred = out / f"{name}_dt{dt}_{method}{tag}.h5"
             m, seconds = solve_and_evaluate(data, gt, pred, dt, [
                 "--method", "stereo-egomotion", "--calib", calib, "--frame-step", 4, "--stereo-depth", method,
-                "--min-window-events", args.min_window_events, *extra])
+                *extra])
             secs.append(seconds / max(1, len(MvsecData(data, "left").frame_windows(dt, 4))))
             errors.append(m.get("depth", {}).get("10", float("nan")))
             frames.append(m.get("depth_details", {}).get("per_threshold", {}).get("10", {}).get("n_frames", 0))

@@ -158,7 +158,7 @@ def _with_settings(config, settings):
     the item for an unknown field, a value that is not a Python literal, or one the config rejects)."""
     if not settings:
         return config
-    fields = {f.name: f for f in dataclasses.fields(config)}
+    fields = {f.name for f in dataclasses.fields(config)}
     changes = {}
     for item in settings:
         name, sep, text = item.partition("=")
