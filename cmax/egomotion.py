@@ -74,7 +74,10 @@ class EgomotionConfig:
         (stride subsample, 0 = all), quasi-Newton iterations). ftol: their relative tolerance.
     rotation_optimizer: ``"bfgs"`` (default): :func:`cmax.fused_bfgs.minimize_linear_field`, the whole
         level in one compiled call (a fresh inverse Hessian per level), first step
-        ``bfgs_step0_px`` px of flow at the farthest corner; ``"lbfgsb"``: scipy's L-BFGS-B (the earlier
+        ``bfgs_step0_px`` px of flow at the farthest corner, stopping early where a backtracked step moved
+        no parameter by more than ``bfgs_xtol_px`` px of flow there (the line search stalling on the
+        loss's small-scale roughness: on the speed benchmark's indoor #1 the quarter-scale level took 8
+        more evaluations for steps of 0.001-0.004 px); ``"lbfgsb"``: scipy's L-BFGS-B (the earlier
         default; its per-evaluation Python overhead was about 0.12 ms of a 0.4-0.6 ms evaluation).
     search_range_px, search_steps, roll_steps, search_max_events, search_scale: the rotation search grid
         (``search_steps`` per pitch/yaw axis, ``roll_steps`` for roll; < 2 disables the search).
@@ -125,6 +128,7 @@ class EgomotionConfig:
     ftol: float = 1e-5
     rotation_optimizer: str = "bfgs"
     bfgs_step0_px: float = 1.0
+    bfgs_xtol_px: float = 0.01
     search_range_px: float = 24.0
     search_steps: int = 5
     roll_steps: int = 3
@@ -172,6 +176,8 @@ class EgomotionConfig:
                              f"{ROTATION_OPTIMIZERS}")
         if not self.bfgs_step0_px > 0:
             raise ValueError("bfgs_step0_px must be > 0")
+        if not self.bfgs_xtol_px >= 0:
+            raise ValueError("bfgs_xtol_px must be >= 0")
         if self.rigid_init not in RIGID_INITS:
             raise ValueError(f"unknown rigid_init {self.rigid_init!r}; use one of {RIGID_INITS}")
         if self.init_patch_size < 1 or self.init_directions < 1 or self.init_min_events < 1:
@@ -341,7 +347,7 @@ class RotationSolver:
             if c.rotation_optimizer == "bfgs":
                 omega, value, nit, nfev = minimize_linear_field(
                     level.loss, level.x, level.y, level.tau, level.pol, idx, wu, idx, wv, omega, bounds, peak,
-                    norm=level.z, step0=c.bfgs_step0_px, max_iter=iters, ftol=c.ftol)
+                    norm=level.z, step0=c.bfgs_step0_px, max_iter=iters, ftol=c.ftol, xtol=c.bfgs_xtol_px)
                 counter[0] += nfev
                 its += nit
                 # the loss at the solution on this level's events (``loss_after`` when they are its score's)

@@ -21,8 +21,10 @@ Method (dense BFGS, for a handful of parameters):
   parabola through ``f``, the slope and the rejected value, within 0.1-0.5 of the last step) with the
   Armijo condition ``f(x + s) <= f(x) + 1e-4 g.s``.
 * Stops after ``max_iter`` iterations, when a step's relative decrease ``(f - f_new) / max(|f|, |f_new|,
-  1)`` is at most ``ftol`` (L-BFGS-B's ``ftol`` test), when the line search finds no decrease, or when the
-  free gradient is zero.
+  1)`` is at most ``ftol`` (L-BFGS-B's ``ftol`` test), when a backtracked step moved no scaled parameter by
+  more than ``xtol`` (0 by default: off; the line search stalling on the loss's small-scale roughness,
+  where further steps are as short), when the line search finds no decrease, or when the free gradient is
+  zero.
 """
 
 from __future__ import annotations
@@ -51,7 +53,7 @@ def _eval(z, scale, x, y, tau, pol, iu, wu, iv, wv, v_offset, tau_refs, height, 
 
 @njit(cache=True, error_model="numpy")
 def _bfgs_kernel(x, y, tau, pol, iu, wu, iv, wv, v_offset, theta0, lo, hi, scale, inv_norm, step0, max_iter, ftol,
-                 max_backtracks, tau_refs, height, width, eps, normalize, s1, st, touched, losses, counts, out):
+                 xtol, max_backtracks, tau_refs, height, width, eps, normalize, s1, st, touched, losses, counts, out):
     """Returns (loss at the solution, iterations, evaluations); the solution is written to ``out``."""
     n = x.shape[0]
     k = theta0.shape[0]
@@ -145,12 +147,19 @@ def _bfgs_kernel(x, y, tau, pol, iu, wu, iv, wv, v_offset, theta0, lo, hi, scale
                 for b in range(k):
                     hinv[a, b] += (rho * rho * yhy + rho) * s[a] * s[b] - rho * (hy[a] * s[b] + s[a] * hy[b])
         decrease = f - fn
+        moved_max = 0.0
+        for j in range(k):
+            moved_max = max(moved_max, abs(s[j]))
         z[:] = zn
         g[:] = gn
         f = fn
         # converged when a full quasi-Newton step gains little; a small gain after backtracking means
         # a poor model, which the update above improves
         if alpha == 1.0 and decrease <= ftol * max(abs(f + decrease), abs(f), 1.0):
+            break
+        # a backtracked step that moved every scaled coordinate by at most xtol: the line search is
+        # stalling on the objective's small-scale roughness, and further steps are as short
+        if alpha < 1.0 and moved_max <= xtol:
             break
     for j in range(k):
         out[j] = z[j] / scale[j]
@@ -159,7 +168,7 @@ def _bfgs_kernel(x, y, tau, pol, iu, wu, iv, wv, v_offset, theta0, lo, hi, scale
 
 def minimize_linear_field(loss: TimestampLoss, x, y, tau, pol, iu, wu, iv, wv, theta0, bounds, scale, *,
                           norm: float = 1.0, v_offset: int = 0, step0: float = 1.0, max_iter: int = 30,
-                          ftol: float = 1e-5, max_backtracks: int = 12):
+                          ftol: float = 1e-5, xtol: float = 0.0, max_backtracks: int = 12):
     """Minimise ``loss.linear_field(...)[0] / norm`` over ``theta`` in the box ``bounds`` (see the module
     docstring), in one compiled call.
 
@@ -176,13 +185,14 @@ def minimize_linear_field(loss: TimestampLoss, x, y, tau, pol, iu, wu, iv, wv, t
     scale = np.ascontiguousarray(scale, dtype=np.float64).ravel()
     if scale.shape[0] != k or not np.all(scale > 0):
         raise ValueError(f"scale needs {k} positive entries, got {scale}")
-    if not (norm > 0 and step0 > 0 and max_iter >= 0 and ftol >= 0):
-        raise ValueError("norm and step0 must be > 0, max_iter and ftol >= 0")
+    if not (norm > 0 and step0 > 0 and max_iter >= 0 and ftol >= 0 and xtol >= 0):
+        raise ValueError("norm and step0 must be > 0, max_iter, ftol and xtol >= 0")
     n = x.shape[0]
     loss._prepare(n)
     out = np.empty(k)
     f, it, nfev = _bfgs_kernel(x, y, tau, pol, iu, wu, iv, wv, int(v_offset), theta0, np.ascontiguousarray(b[:, 0]),
                                np.ascontiguousarray(b[:, 1]), scale, 1.0 / float(norm), float(step0), int(max_iter),
-                               float(ftol), int(max_backtracks), loss.tau_refs, loss.height, loss.width, loss.eps,
-                               loss._mode, loss._s1, loss._st, loss._touched, loss.last_losses, loss.last_counts, out)
+                               float(ftol), float(xtol), int(max_backtracks), loss.tau_refs, loss.height, loss.width,
+                               loss.eps, loss._mode, loss._s1, loss._st, loss._touched, loss.last_losses,
+                               loss.last_counts, out)
     return out, float(f), int(it), int(nfev)

@@ -252,3 +252,5 @@ def test_bad_input():
         RotationSolver((200.0, 200.0))
     with pytest.raises(ValueError, match="one entry per level"):
         EgomotionConfig(max_iter=(1,))
+    with pytest.raises(ValueError, match="bfgs_xtol_px must be >= 0"):
+        EgomotionConfig(bfgs_xtol_px=-0.01)

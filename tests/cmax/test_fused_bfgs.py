@@ -87,3 +87,29 @@ def test_bad_input():
         minimize_linear_field(loss, *args, np.zeros(2), bounds, np.ones(2), norm=0.0, v_offset=1)
     with pytest.raises(ValueError, match="bounds"):
         minimize_linear_field(loss, *args, np.zeros(2), [(-M, M)], np.ones(2), norm=norm, v_offset=1)
+
+
+def test_xtol_stops_at_the_first_short_backtracked_step():
+    loss, args, norm = _translation_problem()
+    bounds = [(-M, M), (-M, M)]
+
+    def solve(max_iter, xtol):
+        return minimize_linear_field(loss, *args, np.zeros(2), bounds, np.ones(2), norm=norm, v_offset=1,
+                                     max_iter=max_iter, xtol=xtol)
+
+    full = solve(40, 0.0)
+    # an unbounded xtol stops after the first iteration whose step was backtracked, at any length
+    theta, value, k, nfev = solve(40, np.inf)
+    assert 1 <= k < full[2] and nfev < full[3]
+    # the same path as without xtol, cut after k iterations
+    cut = solve(k, 0.0)
+    np.testing.assert_array_equal(theta, cut[0])
+    assert (value, nfev) == (cut[1], cut[3])
+    # ... and the k-th was the first to backtrack: the iterations before took one evaluation each
+    assert nfev > k + 1 and solve(k - 1, 0.0)[3] == k
+    # a tolerance below every step's length changes nothing
+    tiny = solve(40, 1e-12)
+    np.testing.assert_array_equal(tiny[0], full[0])
+    assert tiny[2:] == full[2:]
+    with pytest.raises(ValueError, match="xtol >= 0"):
+        solve(40, -1.0)
