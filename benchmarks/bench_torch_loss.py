@@ -3,8 +3,8 @@
 Usage: ``python benchmarks/bench_torch_loss.py [--quick]``. Issue 5, sec. 4: the numba op
 (``learned.ops.batched_timestamp_loss_op``, the CPU default) beside the torch-native twin
 (``learned.torch_loss.timestamp_loss_torch``) on CPU, target numba >= 10x faster; with one and two
-torch threads (the numba kernel is serial: it runs one sample after another in either case); GPU
-figures of the twin when CUDA is available.
+torch threads (the numba op splits the batch's samples over as many threads as torch has, its default;
+each sample is one serial kernel call); GPU figures of the twin when CUDA is available.
 
 Inputs: 8 windows of 30,000 events from the bundled real DAVIS346 recording (windows start 6,000
 events apart, so they overlap; each gets its own seeded +-0.5 px dither) with a seeded per-event flow
@@ -138,8 +138,8 @@ def main() -> None:
     print(_timing.machine_line() + f", torch {torch.__version__}")
     _timing.print_table(["image", "dtype", "torch threads", "numba op ms", "torch twin ms", "twin / numba",
                          "1-thread CPU ms numba / twin", "rel. diff value / grad"], rows)
-    print("\ntarget: numba op >= 10x faster than the torch twin on CPU. The numba kernel runs serially "
-          "(one sample after another) whatever the torch thread count.")
+    print("\ntarget: numba op >= 10x faster than the torch twin on CPU. The numba op splits the samples over "
+          "torch's thread count (its default num_threads=None): one serial kernel call per sample.")
     if torch.cuda.is_available():
         gpu_rows = []
         for shape in (_timing.SENSOR, CROP):

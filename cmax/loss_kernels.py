@@ -169,7 +169,7 @@ def _splat_pass(x, y, tau, pol, u, v, tr, height, width, s1, st, touched, qs, fx
     return nt
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", nogil=True)
 def _ts_loss_kernel(x, y, tau, pol, u, v, tau_refs, height, width, eps, normalize, want_grad,
                     s1, st, touched, gu, gv, losses, counts):
     """Fused timestamp loss (+ gradient). ``s1``/``st`` are zeroed workspaces of size 2*H*W and are
@@ -559,16 +559,20 @@ class TimestampLoss:
         if self._touched.size < need:
             self._touched = np.zeros(need, dtype=np.int64)
 
-    def __call__(self, x, y, tau, pol, u, v, grad: bool = True):
+    def __call__(self, x, y, tau, pol, u, v, grad: bool = True, out=None):
         """Loss and, when ``grad``, its gradient (dL/du, dL/dv) per event (float64 arrays).
 
         ``x, y, tau, u, v`` are float64 and ``pol`` int64 (0/1) 1-D arrays of one length; use
-        :func:`timestamp_loss` for validated, converting input.
+        :func:`timestamp_loss` for validated, converting input. ``out``: with ``grad``, two contiguous
+        float64 (N,) arrays (unchecked) the gradient is written to and returned as, instead of new ones.
         """
         n = x.shape[0]
         self._prepare(n)
-        gu = np.empty(n) if grad else np.empty(0)
-        gv = np.empty(n) if grad else np.empty(0)
+        if grad and out is not None:
+            gu, gv = out
+        else:
+            gu = np.empty(n) if grad else np.empty(0)
+            gv = np.empty(n) if grad else np.empty(0)
         loss = _ts_loss_kernel(x, y, tau, pol, u, v, self.tau_refs, self.height, self.width, self.eps,
                                self._mode, grad, self._s1, self._st, self._touched, gu, gv,
                                self.last_losses, self.last_counts)

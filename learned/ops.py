@@ -1,11 +1,13 @@
 """The timestamp loss (Zhu et al. 2019, eqs. 5-8) as a torch op over the numba kernel of ``cmax``.
 
 The forward pass runs :class:`cmax.loss_kernels.TimestampLoss` (float64, on CPU, through numpy views
-of the tensors) once per sample of a batch and keeps the kernel's exact per-event gradient; the
-backward pass scales that gradient by the incoming gradient of each sample's loss. The op is
-registered with ``torch.library.custom_op`` (plus ``register_fake`` and ``register_autograd``), so
-``torch.compile`` traces around it (it is one opaque node in the graph) and ``torch.library.opcheck``
-passes.
+of the tensors) once per sample of a batch (the samples split over ``num_threads`` threads, torch's
+intra-op count by default: the kernel releases the GIL, and each thread has its own workspaces; each
+sample is one serial kernel call, so the result is the same for any count) and keeps the kernel's
+exact per-event gradient; the backward pass scales that gradient by the incoming gradient of each
+sample's loss. The op is registered with ``torch.library.custom_op`` (plus ``register_fake`` and
+``register_autograd``), so ``torch.compile`` traces around it (it is one opaque node in the graph) and
+``torch.library.opcheck`` passes.
 
 Definitions (see the ``cmax.loss_kernels`` docstring for the full statement):
 
@@ -29,8 +31,10 @@ event lies in). Second derivatives are not supported.
 
 from __future__ import annotations
 
+import os
 import threading
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import torch
@@ -78,64 +82,143 @@ def _scratch(name: str, n: int) -> np.ndarray:
     return buf[:n]
 
 
-def _np64(t: Tensor, name: str) -> np.ndarray:
-    """A float64 contiguous numpy view of CPU tensor ``t`` (no copy when it is one), else a copy into the
-    thread's scratch buffer ``name`` (valid until the next call)."""
+_pool_lock = threading.Lock()
+_pool_state: dict = {"pool": None, "size": 0, "pid": None}
+
+
+def _workers(n: int) -> ThreadPoolExecutor:
+    """A process-wide pool of at least ``n`` threads, made on first use (again after a fork: a forked
+    child, a DataLoader worker, has the pool object but none of its threads)."""
+    with _pool_lock:
+        st = _pool_state
+        if st["pool"] is None or st["size"] < n or st["pid"] != os.getpid():
+            if st["pool"] is not None and st["pid"] == os.getpid():
+                st["pool"].shutdown(wait=False)  # a smaller pool: its idle threads end
+            st.update(pool=ThreadPoolExecutor(max_workers=n, thread_name_prefix="cmax-loss"), size=n,
+                      pid=os.getpid())
+        return st["pool"]
+
+
+def _sample_groups(offs: np.ndarray, num_threads: int) -> list[range]:
+    """The samples split into at most ``num_threads`` runs of consecutive samples with about equal events
+    each (the kernel's cost is about linear in them)."""
+    num = offs.shape[0] - 1
+    k = max(1, min(int(num_threads), num))
+    if k == 1:
+        return [range(num)]
+    total = float(offs[-1])
+    # sample b goes to the run its first event's share of the batch falls in
+    cut = np.searchsorted(offs[:-1], [total * j / k for j in range(1, k)], side="left")
+    bounds = [0, *sorted(set(int(c) for c in cut) - {0, num}), num]
+    return [range(a, b) for a, b in zip(bounds[:-1], bounds[1:], strict=True) if b > a]
+
+
+def _run_samples(groups: list[range], work) -> None:
+    """``work(b)`` for every sample, each run of ``groups`` on its own thread (the first on this one);
+    the kernel releases the GIL, and each thread has its own workspaces (``_kernel``)."""
+    def run(group):
+        for b in group:
+            work(b)
+
+    if len(groups) == 1:
+        run(groups[0])
+        return
+    futures = [_workers(len(groups) - 1).submit(run, g) for g in groups[1:]]
+    run(groups[0])
+    for f in futures:
+        f.result()  # re-raises a worker's error here
+
+
+def _host(t: Tensor) -> np.ndarray:
+    """A contiguous numpy view of ``t`` on the CPU (a copy only where it is on another device, not
+    contiguous, or bfloat16, which numpy lacks)."""
     t = t.detach().cpu()
-    if t.dtype == torch.float64 and t.is_contiguous():
-        return t.numpy()
-    out = _scratch(name, t.shape[0])
-    out[:] = t.numpy() if t.dtype != torch.bfloat16 else t.float().numpy()
+    if t.dtype == torch.bfloat16:
+        t = t.float()
+    return np.ascontiguousarray(t.numpy())
+
+
+def _f64(a: np.ndarray, name: str) -> np.ndarray:
+    """``a`` as float64: itself, or a copy into this thread's scratch buffer ``name`` (valid until its
+    next use)."""
+    if a.dtype == np.float64:
+        return a
+    out = _scratch(name, a.shape[0])
+    out[:] = a
     return out
+
+
+_OUT_DTYPES = {torch.float64: np.float64, torch.float32: np.float32}
 
 
 @torch.library.custom_op(_OP_NAME, mutates_args=())
 def _timestamp_loss_raw(x: Tensor, y: Tensor, tau: Tensor, pol: Tensor, u: Tensor, v: Tensor, offsets: Tensor,
                         height: int, width: int, tau_refs: list[float], eps: float,
-                        normalize: str, want_grad: bool = True) -> tuple[Tensor, Tensor, Tensor]:
+                        normalize: str, want_grad: bool = True,
+                        num_threads: int = 1) -> tuple[Tensor, Tensor, Tensor]:
     """Per-sample losses (B,) and the per-event gradient (dL_b/du_i, dL_b/dv_i) (N,) each, where b is
     the sample of event i; all in ``u``'s dtype and device (computed in float64 on CPU). With
-    ``want_grad=False`` the kernel skips the gradient pass and the gradients returned are zeros."""
-    xs, ys, ts, us, vs = (_np64(a, name) for a, name in ((x, "x"), (y, "y"), (tau, "tau"), (u, "u"), (v, "v")))
-    ps = np.ascontiguousarray(pol.detach().cpu().to(torch.int64).numpy())
+    ``want_grad=False`` the kernel skips the gradient pass and the gradients returned are zeros. The
+    samples are split over ``num_threads`` threads (0: ``torch.get_num_threads()`` when the op runs; each
+    sample is computed by one thread, as it would be serially: the results do not depend on the count)."""
+    cols = [(name, _host(t)) for name, t in (("x", x), ("y", y), ("tau", tau), ("u", u), ("v", v))]
+    ps = _host(pol)
     offs = offsets.detach().cpu().to(torch.int64).numpy()
-    n = xs.shape[0]
-    for name, arr in (("x", xs), ("y", ys), ("tau", ts), ("u", us), ("v", vs)):
-        # a sum is finite when every entry is (and is cheaper than isfinite(...).all()): NaN events would
-        # otherwise be dropped silently by the kernel's bounds checks
-        if not np.isfinite(arr.sum()) and not np.isfinite(arr).all():
-            raise ValueError(f"timestamp loss: {name} holds NaN/inf")
-    if n and (ps.min() < 0 or ps.max() > 1):
-        raise ValueError(f"timestamp loss: pol must be a channel index 0/1, got values in [{ps.min()}, {ps.max()}]")
+    n = cols[0][1].shape[0]
     if offs[0] != 0 or offs[-1] != n or (np.diff(offs) < 0).any():
         raise ValueError(f"timestamp loss: offsets must rise from 0 to N={n}, got {offs.tolist()}")
-    kernel = _kernel(height, width, tau_refs, eps, normalize)
+    if num_threads < 0:
+        raise ValueError(f"timestamp loss: num_threads must be >= 1 (0: torch's thread count), got {num_threads}")
     num = offs.shape[0] - 1
     losses = np.zeros(num)
-    # float64 results are handed out as they are (fresh arrays); others are converted (from scratch)
-    fresh = u.dtype == torch.float64
-    if not want_grad:
-        gu = gv = np.zeros(n)
-        for b in range(num):
-            sl = slice(int(offs[b]), int(offs[b + 1]))
-            if sl.stop > sl.start:
-                losses[b] = kernel(xs[sl], ys[sl], ts[sl], ps[sl], us[sl], vs[sl], grad=False)
-        out = [torch.from_numpy(a).to(device=u.device, dtype=u.dtype) for a in (losses, gu)]
-        return out[0], out[1], out[1].clone()
-    gu = np.empty(n) if fresh else _scratch("gu", n)
-    gv = np.empty(n) if fresh else _scratch("gv", n)
-    for b in range(num):
+    # the gradient in u's dtype where numpy has it (float64: the kernel writes straight into it)
+    out_dtype = _OUT_DTYPES.get(u.dtype, np.float64)
+    gu = np.empty(n, out_dtype) if want_grad else None
+    gv = np.empty(n, out_dtype) if want_grad else None
+
+    def sample(b):
+        """Sample ``b`` on this thread: its events converted and checked, the kernel (this thread's
+        workspaces), its gradient written to its slice."""
         i0, i1 = int(offs[b]), int(offs[b + 1])
         if i1 == i0:
-            continue
+            return
         sl = slice(i0, i1)
-        losses[b], gu[sl], gv[sl] = kernel(xs[sl], ys[sl], ts[sl], ps[sl], us[sl], vs[sl], grad=True)
-    out = [torch.from_numpy(a).to(device=u.device, dtype=u.dtype) for a in (losses, gu, gv)]
-    return out[0], out[1], out[2]
+        args = []
+        for name, arr in cols:
+            a = _f64(arr[sl], name)
+            # a sum is finite when every entry is (and is cheaper than isfinite(...).all()): NaN events
+            # would otherwise be dropped silently by the kernel's bounds checks
+            if not np.isfinite(a.sum()) and not np.isfinite(a).all():
+                raise ValueError(f"timestamp loss: {name} holds NaN/inf")
+            args.append(a)
+        p = ps[sl].astype(np.int64, copy=False)
+        lo, hi = p.min(), p.max()
+        if lo < 0 or hi > 1:
+            raise ValueError(f"timestamp loss: pol must be a channel index 0/1, got values in [{lo}, {hi}]")
+        kernel = _kernel(height, width, tau_refs, eps, normalize)
+        xs, ys, ts, us, vs = args
+        if not want_grad:
+            losses[b] = kernel(xs, ys, ts, p, us, vs, grad=False)
+        elif out_dtype == np.float64:
+            losses[b] = kernel(xs, ys, ts, p, us, vs, grad=True, out=(gu[sl], gv[sl]))[0]
+        else:
+            m = i1 - i0
+            losses[b], gu[sl], gv[sl] = kernel(xs, ys, ts, p, us, vs, grad=True,
+                                               out=(_scratch("gu", m), _scratch("gv", m)))
+
+    _run_samples(_sample_groups(offs, num_threads or torch.get_num_threads()), sample)
+
+    def tensor(a: np.ndarray) -> Tensor:
+        return torch.from_numpy(a).to(device=u.device, dtype=u.dtype)
+
+    if not want_grad:
+        zeros = torch.zeros(n, dtype=u.dtype, device=u.device)
+        return tensor(losses), zeros, zeros.clone()
+    return tensor(losses), tensor(gu), tensor(gv)
 
 
 @_timestamp_loss_raw.register_fake
-def _(x, y, tau, pol, u, v, offsets, height, width, tau_refs, eps, normalize, want_grad=True):
+def _(x, y, tau, pol, u, v, offsets, height, width, tau_refs, eps, normalize, want_grad=True, num_threads=1):
     return u.new_empty(offsets.shape[0] - 1), torch.empty_like(u), torch.empty_like(u)
 
 
@@ -171,9 +254,9 @@ def _setup_context(ctx, inputs, output):
 def _backward(ctx, g_losses, g_gu, g_gv):
     offsets, gu, gv = ctx.saved_tensors
     if g_losses is None:
-        return (None,) * 13
+        return (None,) * 14
     du, dv = _scale_segments(g_losses.to(gu.dtype), offsets, gu, gv)
-    return None, None, None, None, du, dv, None, None, None, None, None, None, None
+    return None, None, None, None, du, dv, None, None, None, None, None, None, None, None
 
 
 torch.library.register_autograd(_OP_NAME, _backward, setup_context=_setup_context)
@@ -254,7 +337,8 @@ def _as_offsets(offsets, n: int, device) -> Tensor:
 def batched_timestamp_loss_op(x: Tensor, y: Tensor, tau: Tensor, pol: Tensor, u: Tensor, v: Tensor,
                               offsets: Tensor | Sequence[int] | None, height: int, width: int,
                               tau_refs: Sequence[float] = (0.0, 1.0), eps: float = 1e-9,
-                              normalize: bool | str = True, reduction: str = "mean") -> Tensor:
+                              normalize: bool | str = True, reduction: str = "mean",
+                              num_threads: int | None = None) -> Tensor:
     """The timestamp loss of a batch of windows through the numba kernel (differentiable in u, v).
 
     Args:
@@ -266,6 +350,8 @@ def batched_timestamp_loss_op(x: Tensor, y: Tensor, tau: Tensor, pol: Tensor, u:
         eps: denominator offset of T. normalize: ``True`` / ``"touched"`` (divide by the number of cells
             with weight), ``False`` / ``"none"``, or ``"soft"`` (the soft cell count; module docstring).
         reduction: ``"mean"`` (default) or ``"sum"`` of the per-sample losses, or ``"none"`` (B,).
+        num_threads: threads the samples are split over (each sample on one thread; the result does not
+            depend on it); None (default): torch's intra-op thread count, ``torch.get_num_threads()``.
 
     Returns:
         a scalar (or (B,)) tensor in ``u``'s dtype.
@@ -273,10 +359,14 @@ def batched_timestamp_loss_op(x: Tensor, y: Tensor, tau: Tensor, pol: Tensor, u:
     offs = _as_offsets(offsets, x.shape[0] if isinstance(x, Tensor) else 0,
                        u.device if isinstance(u, Tensor) else "cpu")
     _check_inputs(x, y, tau, pol, u, v, offs, height, width, tau_refs, eps)
+    if num_threads is not None and (isinstance(num_threads, bool) or not isinstance(num_threads, int | np.integer)
+                                    or num_threads < 1):
+        raise ValueError(f"num_threads must be None or a positive integer, got {num_threads!r}")
+    threads = 0 if num_threads is None else num_threads  # 0: the op reads torch's count when it runs
     want_grad = torch.is_grad_enabled() and (u.requires_grad or v.requires_grad)
     losses, _, _ = _timestamp_loss_raw(x, y, tau, pol, u, v, offs, int(height), int(width),
                                        [float(t) for t in tau_refs], float(eps), normalize_mode(normalize),
-                                       want_grad)
+                                       want_grad, int(threads))
     return reduce_losses(losses, reduction)
 
 
@@ -292,21 +382,23 @@ def timestamp_loss_op(x: Tensor, y: Tensor, tau: Tensor, pol: Tensor, u: Tensor,
 class NumbaTimestampLoss(torch.nn.Module):
     """``nn.Module`` form of :func:`batched_timestamp_loss_op` with the settings fixed.
 
-    ``forward(x, y, tau, pol, u, v, offsets=None)`` returns the reduced loss.
+    ``forward(x, y, tau, pol, u, v, offsets=None)`` returns the reduced loss. ``num_threads``: as
+    :func:`batched_timestamp_loss_op` (None: torch's thread count at each call).
     """
 
     def __init__(self, height: int, width: int, tau_refs: Sequence[float] = (0.0, 1.0), eps: float = 1e-9,
-                 normalize: bool | str = True, reduction: str = "mean") -> None:
+                 normalize: bool | str = True, reduction: str = "mean", num_threads: int | None = None) -> None:
         super().__init__()
         if reduction not in _REDUCTIONS:
             raise ValueError(f"reduction must be one of {_REDUCTIONS}, got {reduction!r}")
         self.height, self.width = int(height), int(width)
         self.tau_refs = tuple(float(t) for t in tau_refs)
         self.eps, self.normalize, self.reduction = float(eps), normalize_mode(normalize), reduction
+        self.num_threads = num_threads
 
     def forward(self, x, y, tau, pol, u, v, offsets=None):
         return batched_timestamp_loss_op(x, y, tau, pol, u, v, offsets, self.height, self.width, self.tau_refs,
-                                         self.eps, self.normalize, self.reduction)
+                                         self.eps, self.normalize, self.reduction, self.num_threads)
 
     def extra_repr(self) -> str:
         return (f"{self.height}x{self.width}, tau_refs={self.tau_refs}, eps={self.eps}, "

@@ -294,3 +294,65 @@ def test_no_grad_skips_the_gradient_pass_with_the_same_value():
     _, gu, gv = torch.ops.cmax_learned.timestamp_loss(x, y, tau, pol, u, v, torch.tensor([0, 60]), H, W,
                                                       [0.0, 1.0], 1e-9, "touched", False)
     assert not gu.any() and not gv.any()
+
+
+def test_threads_split_samples_without_changing_results():
+    from learned.ops import _sample_groups
+
+    sizes = [40, 0, 7, 90, 33, 1, 60, 25, 0]
+    samples = [_window(60 + b, n) for b, n in enumerate(sizes)]
+    cols, offs = concat_samples(samples)
+    x, y, tau, pol, u, v = cols
+    results = []
+    for threads in (1, 2, 3, 8, 20, None):
+        for grad in (True, False):
+            uu = u.clone().requires_grad_(grad)
+            vv = v.clone().requires_grad_(grad)
+            losses = batched_timestamp_loss_op(x, y, tau, pol, uu, vv, offs, H, W, reduction="none",
+                                               num_threads=threads)
+            if grad:
+                (losses * torch.arange(1.0, len(sizes) + 1, dtype=losses.dtype)).sum().backward()
+                results.append((losses.detach(), uu.grad, vv.grad))
+            else:
+                results.append((losses,))
+    # every thread count gives the serial result, bit for bit (each sample is one thread's, in order)
+    for got in results[2::2]:
+        for a, b in zip(got, results[0], strict=True):
+            torch.testing.assert_close(a, b, rtol=0, atol=0)
+    for got in results[3::2]:
+        torch.testing.assert_close(got[0], results[0][0], rtol=0, atol=0)
+    want = [cmax_loss(*(t.numpy() for t in s), (H, W), grad=False) if s[0].numel() else 0.0 for s in samples]
+    np.testing.assert_allclose(results[0][0].numpy(), want, rtol=1e-14)
+    # the split: consecutive runs covering every sample once, at most the thread count, balanced by events
+    o = offs.numpy()
+    for k in (1, 2, 3, 4, 9, 50):
+        groups = _sample_groups(o, k)
+        assert [b for g in groups for b in g] == list(range(len(sizes))) and len(groups) <= k
+    two = _sample_groups(o, 2)
+    assert len(two) == 2 and abs(2 * o[two[0][-1] + 1] - o[-1]) <= 2 * max(sizes)
+    with pytest.raises(ValueError, match="num_threads"):
+        batched_timestamp_loss_op(x, y, tau, pol, u, v, offs, H, W, num_threads=0)
+    with pytest.raises(ValueError, match="num_threads"):
+        NumbaTimestampLoss(H, W, num_threads=True)(x, y, tau, pol, u, v, offs)
+
+
+def _loss_in_child(queue):
+    x, y, tau, pol, u, v = _window(70, 80)
+    queue.put(batched_timestamp_loss_op(x, y, tau, pol, u, v, [0, 30, 50, 80], H, W, reduction="none",
+                                        num_threads=3).tolist())
+
+
+def test_threads_work_in_a_forked_child():
+    """The worker pool is made again in a forked child (a DataLoader worker), which has none of its threads."""
+    import multiprocessing as mp
+
+    x, y, tau, pol, u, v = _window(70, 80)
+    here = batched_timestamp_loss_op(x, y, tau, pol, u, v, [0, 30, 50, 80], H, W, reduction="none",
+                                     num_threads=3).tolist()  # the pool exists before the fork
+    ctx = mp.get_context("fork")
+    queue = ctx.Queue()
+    child = ctx.Process(target=_loss_in_child, args=(queue,))
+    child.start()
+    got = queue.get(timeout=60)
+    child.join(timeout=60)
+    assert child.exitcode == 0 and got == here
