@@ -25,11 +25,14 @@ Bad windows never stop a run; they are recorded with zero flow, NaN losses and a
 
 * ``zero_duration``: ``t1 <= t0``, or all the window's events share one timestamp;
 * ``too_few_events``: fewer than ``min_events`` events (checked before the events are read);
+* ``invalid_events: <message>``: the window's events hold invalid values
+  (:class:`cmax.events.EventValuesError`: NaN/inf, a polarity that is no encoding, times out of
+  order); the message names the file, key and rows where the source does;
 * ``error: <ExceptionType>: <message>``: the solver raised (or returned something unusable).
 
 Input that is wrong for the whole run raises :class:`DriverError` (a ``ValueError``) with a clear
 message instead: window index ranges outside the source, a sensor size that differs from the
-source's, events that cannot be read or are not valid (NaN, unsorted, outside the sensor).
+source's, events that cannot be read, or events outside the sensor (the sign of a wrong sensor size).
 """
 
 from __future__ import annotations
@@ -53,7 +56,7 @@ import numpy as np
 from tqdm import tqdm
 
 from .atomic import atomic_path, write_text_atomic
-from .events import Events, EventsError
+from .events import Events, EventsError, EventValuesError
 from .result_file import ResultFileError, ResultWriter, WindowRecord, read_result, to_jsonable
 
 __all__ = [
@@ -226,6 +229,10 @@ def solve_window(solver: Callable, source: EventSource, window: Window, sensor_s
         if events.sensor_size is None:
             events = dataclasses.replace(events, sensor_size=tuple(sensor_size))
     except (EventsError, OSError, ValueError) as exc:
+        # a source may wrap the events' own error (cmax.mvsec names the file, key and rows)
+        if isinstance(exc, EventValuesError) or isinstance(exc.__cause__, EventValuesError):
+            return _flagged(window, sensor_size, _one_line(f"invalid_events: {exc}"), n,
+                            time.perf_counter() - start)
         raise DriverError(f"events [{window.e0}, {window.e1}) of window [{window.t0_s!r}, {window.t1_s!r}): "
                           f"{exc}") from exc
     if len(events) != n:

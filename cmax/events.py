@@ -20,6 +20,7 @@ import numpy as np
 
 __all__ = [
     "Events",
+    "EventValuesError",
     "EventsError",
     "from_arrays",
     "from_mvsec",
@@ -31,6 +32,12 @@ __all__ = [
 
 class EventsError(ValueError):
     """Raised for event data that cannot be used as given (the message names the problem)."""
+
+
+class EventValuesError(EventsError):
+    """Event values that are wrong where they stand: NaN/inf coordinates or times, a polarity that is no
+    encoding, times out of order. A fault of some rows, not of the input's layout or sensor size (a
+    sequence run flags the windows holding them and goes on: :mod:`cmax.driver`)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -142,12 +149,13 @@ def _validate(x, y, t, p, sensor_size) -> None:
     for name in ("x", "y", "t"):
         if not np.all(np.isfinite(arrays[name])):
             bad = int(np.count_nonzero(~np.isfinite(arrays[name])))
-            raise EventsError(f"field {name!r} holds {bad} NaN/inf value(s)")
+            raise EventValuesError(f"field {name!r} holds {bad} NaN/inf value(s)")
     if n and not np.all((p == 1) | (p == -1)):
-        raise EventsError("polarity must be -1 or +1 after conversion")
+        raise EventValuesError("polarity must be -1 or +1 after conversion")
     if n and n > 1 and np.any(np.diff(t) < 0):
         first = int(np.argmax(np.diff(t) < 0))
-        raise EventsError(f"timestamps are not sorted: t[{first}]={t[first]!r} > t[{first + 1}]={t[first + 1]!r}")
+        raise EventValuesError(f"timestamps are not sorted: t[{first}]={float(t[first])!r} > "
+                               f"t[{first + 1}]={float(t[first + 1])!r}")
     if sensor_size is not None:
         if (len(sensor_size) != 2 or int(sensor_size[0]) < 1 or int(sensor_size[1]) < 1):
             raise EventsError(f"sensor_size must be (height, width) with positive entries, got {sensor_size}")
@@ -170,13 +178,13 @@ def _convert_polarity(p) -> np.ndarray:
     if not np.issubdtype(p.dtype, np.number):
         raise EventsError(f"polarity has a non-numeric dtype {p.dtype}")
     if not np.all(np.isfinite(p)):
-        raise EventsError("polarity holds NaN/inf")
+        raise EventValuesError("polarity holds NaN/inf")
     values = np.unique(p)
     if np.all(np.isin(values, (-1, 1))):
         return p.astype(np.int8)
     if np.all(np.isin(values, (0, 1))):
         return np.where(p > 0, 1, -1).astype(np.int8)
-    raise EventsError(
+    raise EventValuesError(
         f"polarity values {values[:6].tolist()} are not one of the encodings bool, {{0, 1}} or {{-1, +1}}"
     )
 

@@ -396,19 +396,24 @@ def summarize(result: SolveResult) -> dict:
     """Counts and means of a result.
 
     Returns a dict: ``windows`` K, ``ok`` and ``flagged`` counts, ``status_counts`` {status: count} of
-    the flagged windows (errors grouped as ``error``), ``mean_loss_reduction`` = mean over ok windows
-    with ``loss_before > 0`` of ``1 - loss_after / loss_before`` (NaN if none), ``mean_seconds`` per ok
-    window (NaN if none).
+    the flagged windows (``error`` and ``invalid_events`` grouped without their messages),
+    ``mean_loss_reduction`` = mean over ok windows with ``loss_before > 0`` of ``1 - loss_after /
+    loss_before`` (NaN if none), ``mean_seconds`` per ok window (NaN if none), ``first_messages``
+    {kind: (window index, status)}: the first window of each kind whose status carries a message.
     """
     ok = result.ok
     counts: dict = {}
-    for s in result.status:
+    first: dict = {}
+    for k, s in enumerate(result.status):
         if s != "ok":
-            key = "error" if s.startswith("error") else s
+            key = s.split(":")[0]  # errors and invalid events grouped without their messages
             counts[key] = counts.get(key, 0) + 1
+            if key != s and key not in first:
+                first[key] = (k, s)
     before, after = result.loss_before[ok], result.loss_after[ok]
     valid = np.isfinite(before) & np.isfinite(after) & (before > 0)
     reduction = float(np.mean(1.0 - after[valid] / before[valid])) if valid.any() else float("nan")
     seconds = float(np.mean(result.seconds[ok])) if ok.any() else float("nan")
     return {"windows": len(result), "ok": int(ok.sum()), "flagged": int((~ok).sum()),
-            "status_counts": counts, "mean_loss_reduction": reduction, "mean_seconds": seconds}
+            "status_counts": counts, "mean_loss_reduction": reduction, "mean_seconds": seconds,
+            "first_messages": first}

@@ -243,8 +243,8 @@ class StereoEgomotionSolver:
         if left.sensor_size != right.sensor_size:
             raise CameraError(f"left and right cameras differ in size: {left.sensor_size} vs {right.sensor_size}")
         if not right.baseline_m > 0:
-            raise CameraError(f"the right camera needs a positive baseline (P[0, 3] = -fx b), got "
-                              f"{right.baseline_m} m; is it the left camera's calibration?")
+            raise CameraError(f"the right camera (cam1) needs a positive baseline (P[0][3] = -fx b < 0), got "
+                              f"{right.baseline_m + 0.0:g} m; is it the left camera's calibration?")
         speeds = np.asarray(speeds_m_per_s, dtype=np.float64)
         if speeds.ndim != 1 or speeds.size < 3 or np.any(~(speeds > 0)) or np.any(np.diff(speeds) <= 0):
             raise ValueError("speeds_m_per_s must be >= 3 increasing positive speeds")

@@ -42,6 +42,7 @@ __all__ = [
     "parse_simple_yaml",
     "raw_to_rectified",
     "read_camchain",
+    "read_camera",
     "read_rectification_maps",
     "rectification_maps",
     "rectified_to_raw",
@@ -617,6 +618,27 @@ def find_camchain(calib) -> Path:
     return path
 
 
+def _camchain_mapping(yaml_path, cams) -> tuple[Path, dict]:
+    """(path, the parsed top-level mapping) of a camchain YAML holding the cameras ``cams``."""
+    path = Path(yaml_path)
+    if not path.is_file():
+        raise CalibrationError(f"{path}: camchain file not found")
+    data = parse_simple_yaml(path.read_text(), str(path))
+    if not isinstance(data, dict):
+        raise CalibrationError(f"{path}: top level is not a mapping")
+    for cam in cams:
+        if cam not in data:
+            raise CalibrationError(f"{path}: missing key {cam}")
+    return path, data
+
+
+def read_camera(yaml_path, cam: str = "cam0") -> CameraCalibration:
+    """One camera (``cam0`` = left, ``cam1`` = right) of a camchain YAML, as :func:`read_camchain` reads it;
+    the other camera need not be there (a monocular calibration)."""
+    path, data = _camchain_mapping(yaml_path, (cam,))
+    return _camera_from_yaml(data[cam], cam, str(path))
+
+
 def read_camchain(yaml_path) -> StereoCalibration:
     """Read a Kalibr camchain YAML (``camchain-imucam-<scene>.yaml``): cam0 = left, cam1 = right.
 
@@ -624,15 +646,7 @@ def read_camchain(yaml_path) -> StereoCalibration:
     resolution [W, H], rectification_matrix (3x3), projection_matrix (3x4), T_cn_cnm1 (4x4, cam1).
     Other keys (T_cam_imu, rostopic, ...) are kept in ``CameraCalibration.extras``.
     """
-    path = Path(yaml_path)
-    if not path.is_file():
-        raise CalibrationError(f"{path}: camchain file not found")
-    data = parse_simple_yaml(path.read_text(), str(path))
-    if not isinstance(data, dict):
-        raise CalibrationError(f"{path}: top level is not a mapping")
-    for cam in ("cam0", "cam1"):
-        if cam not in data:
-            raise CalibrationError(f"{path}: missing key {cam}")
+    path, data = _camchain_mapping(yaml_path, ("cam0", "cam1"))
     left = _camera_from_yaml(data["cam0"], "cam0", str(path))
     right = _camera_from_yaml(data["cam1"], "cam1", str(path))
     if left.resolution != right.resolution:

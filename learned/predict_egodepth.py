@@ -37,7 +37,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from cmax.camera import PinholeCamera
+from cmax.camera import CameraError, PinholeCamera
 from cmax.mvsec import MvsecData
 from cmax.result_file import ResultWriter
 
@@ -96,7 +96,13 @@ def predict_egodepth(checkpoint: str | os.PathLike, data_file: str | os.PathLike
     try:
         big_h, big_w = data.sensor_size
         cam, baseline, calib_source = _checkpoint_cameras(ckpt, calib)
-        cam.check_sensor_size((big_h, big_w))
+        try:
+            cam.check_sensor_size((big_h, big_w))
+        except CameraError as exc:
+            where = (f"--calib {calib_source}" if calib is not None
+                     else f"the checkpoint's training cameras ({calib_source})")
+            raise CameraError(f"{where}: {exc} for {data_file}"
+                              + ("" if calib is not None else "; pass the data's own calibration (--calib)")) from exc
         ch, cw = int(cfg["crop"][0]), int(cfg["crop"][1])
         if region == "crop" and (ch > big_h or cw > big_w):
             raise ValueError(f"the checkpoint's crop {ch} x {cw} (H x W) is larger than the sensor of {data_file}, "

@@ -47,7 +47,7 @@ import torch
 from scipy.spatial.transform import Rotation
 from torch.utils.data import Dataset
 
-from cmax.camera import PinholeCamera
+from cmax.camera import CameraError, PinholeCamera
 from cmax.mvsec import MvsecData, MvsecFormatError
 from cmax.result_file import ResultFileError, read_result, read_window_array
 from cmax.stereo import NO_MOTION_DEPTH
@@ -64,40 +64,77 @@ def _end_times(data: MvsecData) -> tuple[float, float]:
     return float(data.events_array(0, 1)[0, 2]), float(data.events_array(n - 1, n)[0, 2])
 
 
+GAP_BIN_S = 1.0
+"""Width of the time bins :func:`check_stereo_file` compares the two cameras' event counts in."""
+GAP_MIN_EVENTS = 200
+GAP_RATIO = 0.1
+
+
+def _right_gap(left: MvsecData, right: MvsecData, t0: float, t1: float) -> tuple[float, float, int, int] | None:
+    """The first stretch of ``[t0, t1]`` (bins of about :data:`GAP_BIN_S`, 4-200 of them) where the left
+    camera has at least :data:`GAP_MIN_EVENTS` events and the right under :data:`GAP_RATIO` times its
+    share of them (the two cameras' overall ratio): ``(start, end, left events, right events)``, or None.
+    Event counts come from bisections of the time columns, not from reading the events."""
+    bins = int(np.clip(np.ceil((t1 - t0) / GAP_BIN_S), 4, 200))
+    edges = np.linspace(t0, t1, bins + 1)
+    edges[-1] = np.nextafter(t1, np.inf)
+    nl = np.diff([left.search_time(t) for t in edges])
+    nr = np.diff([right.search_time(t) for t in edges])
+    share = nr.sum() / max(nl.sum(), 1)
+    bad = np.flatnonzero((nl >= GAP_MIN_EVENTS) & (nr < GAP_RATIO * share * nl))
+    if bad.size == 0:
+        return None
+    a = b = int(bad[0])
+    flagged = set(bad.tolist())
+    while b + 1 in flagged:
+        b += 1
+    return float(edges[a]), float(min(edges[b + 1], t1)), int(nl[a:b + 1].sum()), int(nr[a:b + 1].sum())
+
+
 def check_stereo_file(left_path: str | os.PathLike, right_path: str | os.PathLike | None = None,
                       max_time_offset_s: float = 0.1) -> tuple[tuple[int, int], int, int]:
     """Check that ``left_path``'s left camera and ``right_path``'s (default the same file) right camera
     form a synchronised pair; returns ``(sensor size (H, W), left events, right events)``.
 
     Raises:
-        cmax.mvsec.MvsecFormatError: a camera absent or without events, different sensor sizes, or event
-            streams whose first / last times differ by more than ``max_time_offset_s``.
+        cmax.mvsec.MvsecFormatError: a camera absent or without events, different sensor sizes, event
+            streams whose first / last times differ by more than ``max_time_offset_s``, or a stretch of
+            time where the right camera has under a tenth of its share of events (:func:`_right_gap`: a
+            gap in its stream, which would leave the samples there without a right view).
     """
     left_path = Path(left_path)
     right_path = left_path if right_path is None else Path(right_path)
     left = MvsecData(left_path, "left")
-    right = MvsecData(right_path, "right")
+    right = None
     try:
         nl = left.num_events
+        # the right camera at the left's size: its own frames must match it, and a right group without
+        # frames (or a size attribute) takes it instead of the DAVIS 346 default
+        right = MvsecData(right_path, "right", left.sensor_size)
         nr = right.num_events  # raises, naming the file, when davis/right is absent
         if nl < 1:
             raise MvsecFormatError(f"{left_path}: davis/left/events: no events")
         if nr < 1:
             raise MvsecFormatError(f"{right_path}: davis/right/events: no events (a stereo sample needs the right "
                                    "camera's events; outdoor_day-like files without right data cannot be used)")
-        if left.sensor_size != right.sensor_size:
-            raise MvsecFormatError(f"{right_path}: davis/right: sensor {right.sensor_size} (H, W) differs from the "
-                                   f"left camera's {left.sensor_size} in {left_path}")
         (l0, l1), (r0, r1) = _end_times(left), _end_times(right)
         if abs(l0 - r0) > max_time_offset_s or abs(l1 - r1) > max_time_offset_s:
             raise MvsecFormatError(
                 f"{right_path}: davis/right/events: span [{r0:.6f}, {r1:.6f}] s ({r1 - r0:.3f} s), but "
                 f"{left_path}: davis/left/events span [{l0:.6f}, {l1:.6f}] s ({l1 - l0:.3f} s): the cameras are "
                 f"not time-synchronised (first / last events more than {max_time_offset_s} s apart)")
+        gap = _right_gap(left, right, max(l0, r0), min(l1, r1))
+        if gap is not None:
+            g0, g1, gl, gr = gap
+            raise MvsecFormatError(
+                f"{right_path}: davis/right/events: {gr} events in [{g0:.6f}, {g1:.6f}] s, where {left_path}: "
+                f"davis/left/events has {gl} (under {GAP_RATIO:g} of the right camera's share over the "
+                "sequence): a gap in the right camera's stream")
         return left.sensor_size, nl, nr
     finally:
         left.close()
-        right.close()
+        if right is not None:
+            right.close()
 
 
 def _check_teacher_depth(tpath: Path, data_path: Path,
@@ -165,8 +202,11 @@ class StereoEventWindowDataset(Dataset):
             if not lf.exists():
                 raise FileNotFoundError(f"StereoEventWindowDataset: {lf}: no such file")
             size, _, _ = check_stereo_file(lf, rf, max_time_offset_s)
-            left_camera.check_sensor_size(size)
-            right_camera.check_sensor_size(size)
+            try:
+                left_camera.check_sensor_size(size)
+                right_camera.check_sensor_size(size)
+            except CameraError as exc:
+                raise CameraError(f"StereoEventWindowDataset: {lf}: {exc}") from exc
         self.left = EventWindowDataset(files, num_events=num_events, crop=crop, num_bins=num_bins, seed=seed,
                                        camera="left", random_crop=random_crop, random_start=random_start)
         self.files, self.right_files = files, right
@@ -223,7 +263,7 @@ class StereoEventWindowDataset(Dataset):
         r = self._readers.get(key)
         if r is None:
             path = self.files[f] if camera == "left" else self.right_files[f]
-            r = self._readers[key] = MvsecData(path, camera)
+            r = self._readers[key] = MvsecData(path, camera, self.left.sensor_sizes[f])
         return r
 
     def _camera_sample(self, camera: str, ev, t0: float, t1: float, origin: tuple[int, int], f: int,

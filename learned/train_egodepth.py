@@ -92,7 +92,7 @@ from pathlib import Path
 
 import torch
 
-from cmax.camera import PinholeCamera
+from cmax.camera import CameraError, PinholeCamera
 
 from .egodepth_loss import STEREO_RESOLUTIONS, disparity_teacher_loss, egodepth_loss, pose_teacher_loss
 from .egodepth_network import EgoDepthNet
@@ -334,11 +334,14 @@ def train_egodepth(config: EgoDepthConfig, data_files: str | os.PathLike | Seque
     left_cam, right_cam, camchain = load_stereo_cameras(config.calib)
     rectify = _rectifiers(camchain) if config.rectify else None
     device = torch.device(config.device)
-    dataset = StereoEventWindowDataset(data_files, left_cam, right_cam, num_events=config.num_events,
-                                       crop=config.crop, num_bins=config.num_bins, seed=config.seed,
-                                       random_crop=config.random_crop, random_start=config.random_start,
-                                       rectify=rectify, max_time_offset_s=config.max_time_offset_s,
-                                       teacher_files=config.teacher_files if teachers else None)
+    try:
+        dataset = StereoEventWindowDataset(data_files, left_cam, right_cam, num_events=config.num_events,
+                                           crop=config.crop, num_bins=config.num_bins, seed=config.seed,
+                                           random_crop=config.random_crop, random_start=config.random_start,
+                                           rectify=rectify, max_time_offset_s=config.max_time_offset_s,
+                                           teacher_files=config.teacher_files if teachers else None)
+    except CameraError as exc:
+        raise CameraError(f"calibration {camchain}: {exc}") from exc
     model = build_egodepth_model(arch, seed=config.seed)
     _initialise(model, config, arch, fresh=ckpt is None)
     model = model.to(device)

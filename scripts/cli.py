@@ -192,19 +192,23 @@ def _with_settings(config, settings):
 
 def _egomotion_solver(args, source):
     """(solver, attrs) of an egomotion ``--method``; checks the calibration against the events."""
-    from cmax.camera import CameraError, PinholeCamera
+    from cmax.camera import CameraError
     from cmax.egomotion import EgomotionConfig, EgomotionSolver, RotationSolver
     from cmax.flicker import FlickerFiltered
     from cmax.stereo import StereoEgomotionSolver
-    from eval.calibration import CalibrationError, read_camchain
+    from eval.calibration import CalibrationError, read_camchain, read_camera
 
     if args.calib is None:
         raise CliError(f"--method {args.method} needs --calib (the rectified camera calibration)")
     path = _camchain_path(args.calib)
     try:
-        stereo = read_camchain(path)
         camera_name = getattr(args, "camera", None) or "left"
-        cam = PinholeCamera.from_calibration(stereo.right if camera_name == "right" else stereo.left)
+        if args.method == "stereo-egomotion":
+            stereo = read_camchain(path)
+            calib = stereo.left
+        else:  # one camera: the calibration needs no other
+            calib = read_camera(path, "cam1" if camera_name == "right" else "cam0")
+        cam = _pinhole(calib, "cam1" if camera_name == "right" else "cam0")
         cam.check_sensor_size(source.sensor_size)
         config = EgomotionConfig() if args.rigid_init is None else EgomotionConfig(rigid_init=args.rigid_init)
         config = _with_settings(config, args.settings)
@@ -219,8 +223,9 @@ def _egomotion_solver(args, source):
             if not isinstance(source, MvsecData) or camera_name != "left":
                 raise CliError("--method stereo-egomotion needs an MVSEC file and the left camera (the right "
                                "camera's events come from the same file)")
-            right_cam = PinholeCamera.from_calibration(stereo.right)
+            right_cam = _pinhole(stereo.right, "cam1")
             right = MvsecData(source.path, "right", tuple(source.sensor_size))
+            _check_right_events(right)
             extra = {} if args.stereo_right_weight is None else {"refine_right_weight": args.stereo_right_weight}
             if args.no_static_depth:
                 extra["static_depth"] = False
@@ -232,10 +237,40 @@ def _egomotion_solver(args, source):
             attrs["inverse_depth_unit"] = "1/m"
             attrs["baseline_m"] = right_cam.baseline_m
     except (CameraError, CalibrationError) as exc:
-        raise CliError(f"--calib {path}: {exc}") from exc
+        raise CliError(_calib_error(path, exc)) from exc
     if args.flicker_filter:
         solver = FlickerFiltered(solver, args.flicker_hz)
     return solver, attrs
+
+
+def _pinhole(calib, key: str):
+    """The rectified camera of ``calib`` (camchain entry ``key``), its errors naming the entry."""
+    from cmax.camera import CameraError, PinholeCamera
+
+    try:
+        return PinholeCamera.from_calibration(calib)
+    except CameraError as exc:
+        raise CameraError(f"{key}: {exc}") from exc
+
+
+def _calib_error(path: Path, exc: Exception) -> str:
+    """``--calib PATH: <message>``, without the path twice where the message names it already."""
+    text = str(exc)
+    return f"--calib: {text}" if str(path) in text else f"--calib {path}: {text}"
+
+
+def _check_right_events(right: MvsecData) -> None:
+    """CliError unless the file has the right camera's events (checked once, before any window: without
+    them every stereo window would fail)."""
+    try:
+        n = right.num_events
+    except MvsecFormatError as exc:
+        raise CliError(f"--method stereo-egomotion needs the right camera's events: {exc}") from exc
+    finally:
+        right.close()  # the solver's workers reopen it lazily
+    if n == 0:
+        raise CliError(f"--method stereo-egomotion needs the right camera's events: {right.path}: "
+                       "davis/right/events holds no events")
 
 
 def _check_solve_args(args) -> None:
@@ -364,6 +399,8 @@ def _run_solve(args) -> int:
     print(f"cmax solve: {s['windows']} windows ({report.computed} solved now, {report.reused} reused) "
           f"in {report.wall_seconds:.1f} s -> {report.path}")
     print(f"  ok {s['ok']}, flagged {s['flagged']}" + (f" ({flagged})" if flagged else ""))
+    for kind, (k, status) in s["first_messages"].items():
+        print(f"  first {kind} (window {k}): {status}")
     reduction = s["mean_loss_reduction"]
     seconds = s["mean_seconds"]
     print("  mean loss reduction " + ("n/a" if np.isnan(reduction) else f"{100 * reduction:.1f} %")
@@ -376,6 +413,11 @@ def _run_solve(args) -> int:
         else:
             print(f"  figure -> {save_solve_figure(args.figure, source, result)}")
             _print_contrast(source, result)
+    if len(result) and s["status_counts"].get("error", 0) == len(result):
+        k, status = s["first_messages"]["error"]
+        print(f"cmax: error: the solver failed on every window (the first, window {k}: {status}); "
+              f"the failed windows are in {report.path}", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -701,7 +743,7 @@ def _run_baseline(args) -> int:
         save_training_statistics,
         training_statistics,
     )
-    from eval.calibration import CalibrationError, read_camchain
+    from eval.calibration import CalibrationError, read_camera
     from eval.mvsec_gt import MvsecGTError
 
     if Path(args.out).resolve() == Path(args.like).resolve():
@@ -711,15 +753,15 @@ def _run_baseline(args) -> int:
     like = read_result(args.like)
     path = _camchain_path(args.calib)
     try:
-        stereo = read_camchain(path)
-        cam = PinholeCamera.from_calibration(stereo.right if like.attrs.get("camera") == "right" else stereo.left)
+        cam = PinholeCamera.from_calibration(read_camera(path, "cam1" if like.attrs.get("camera") == "right"
+                                                         else "cam0"))
         if args.train_gt is not None:
             stats = training_statistics(args.train_gt)
         else:
             stats = load_training_statistics(args.train_stats)
         base = egodepth_baseline(like, stats, cam)
     except (CameraError, CalibrationError) as exc:
-        raise CliError(f"--calib {path}: {exc}") from exc
+        raise CliError(_calib_error(path, exc)) from exc
     except MvsecGTError as exc:
         raise CliError(f"{'--train-gt' if args.train_gt is not None else '--train-stats'}: {exc}") from exc
     if args.save_stats is not None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from dataclasses import dataclass, field
 from functools import partial
 
@@ -23,7 +24,7 @@ from cmax.driver import (
 )
 from cmax.events import from_arrays
 from cmax.patch_flow import PatchFlowConfig, solve_patch_flow
-from cmax.result_file import read_result
+from cmax.result_file import read_result, summarize
 
 SIZE = (48, 64)  # (H, W)
 
@@ -407,3 +408,38 @@ def test_min_window_events_gives_the_window_start_to_solvers_that_take_it():
     big = Window(float(events.t[0]), float(events.t[2000]), 0, 2000)
     solve_window(Timed(), source, big, SIZE, min_events=1, min_window_events=800)
     assert seen[-1] == (big.t0_s, None)
+
+
+class _BadValuesSource:
+    """600 events in three windows; the middle window holds a NaN x (``kind="nan"``) or two swapped
+    timestamps (``"unsorted"``), as a corrupt row of a file would."""
+
+    sensor_size = SIZE
+    num_events = 600
+
+    def __init__(self, kind):
+        ev = _events(600, 0.03)
+        self.x, self.y, self.t, self.p = (np.array(a, np.float64) for a in (ev.x, ev.y, ev.t, ev.p))
+        if kind == "nan":
+            self.x[300] = np.nan
+        else:
+            self.t[300], self.t[301] = self.t[301], self.t[300] - 1e-3
+
+    def events(self, i0, i1):
+        return from_arrays(self.x[i0:i1], self.y[i0:i1], self.t[i0:i1], self.p[i0:i1], SIZE)
+
+
+@pytest.mark.parametrize("kind, message", [("nan", "field 'x' holds 1 NaN/inf"),
+                                           ("unsorted", r"timestamps are not sorted: t\[100\]=100\.0")])
+def test_invalid_event_values_flag_their_window_and_the_run_goes_on(tmp_path, kind, message):
+    src = _BadValuesSource(kind)
+    windows = [Window(float(src.t[k]), float(src.t[k + 199]) + 1e-6, k, k + 200) for k in (0, 200, 400)]
+    out = tmp_path / "r.h5"
+    run_windows(fake_solver, src, windows, out, progress=False)
+    r = read_result(out)
+    assert r.status[0] == r.status[2] == "ok"
+    assert r.status[1].startswith("invalid_events: ")
+    assert re.search(message, r.status[1])
+    assert not r.flow_px_per_s[1].any() and np.isnan(r.loss_after[1])
+    s = summarize(r)
+    assert s["status_counts"] == {"invalid_events": 1} and s["first_messages"] == {"invalid_events": (1, r.status[1])}

@@ -17,6 +17,7 @@ from eval.calibration import (
     parse_simple_yaml,
     raw_to_rectified,
     read_camchain,
+    read_camera,
     read_rectification_maps,
     rectification_maps,
     rectified_to_raw,
@@ -299,3 +300,20 @@ def test_find_camchain_in_a_folder_or_as_a_file(tmp_path):
         find_camchain(two)
     with pytest.raises(CalibrationError, match="no such calibration file or folder"):
         find_camchain(tmp_path / "nowhere")
+
+
+def test_read_camera_needs_only_its_own_camera(tmp_path):
+    path = tmp_path / "cc.yaml"
+    path.write_text(KALIBR_SAMPLE)
+    st = read_camchain(path)
+    for cam, want in (("cam0", st.left), ("cam1", st.right)):
+        got = read_camera(path, cam)
+        assert got.intrinsics == want.intrinsics and got.resolution == want.resolution
+        np.testing.assert_array_equal(got.projection_matrix, want.projection_matrix)
+    mono = tmp_path / "mono.yaml"
+    mono.write_text(KALIBR_SAMPLE.split("cam1:")[0])
+    assert read_camera(mono).intrinsics == st.left.intrinsics
+    with pytest.raises(CalibrationError, match="missing key cam1"):
+        read_camera(mono, "cam1")
+    with pytest.raises(CalibrationError, match="missing key cam1"):
+        read_camchain(mono)

@@ -5,6 +5,7 @@ right events, and a calibration without baseline."""
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -84,6 +85,18 @@ def test_missing_right_camera_or_events(seq, tmp_path):
     # like outdoor_day: right events without right frames are fine
     no_frames = _copy_events(paths["data"], tmp_path / "no_frames_data.hdf5")
     assert len(_dataset(seq, files=no_frames)) > 0
+    # ... also without the size attribute write_mvsec_data leaves there: the right camera takes the left's
+    # size (this sequence's 65 x 86), not the DAVIS 346 default
+    import h5py
+
+    with h5py.File(no_frames, "r+") as f:
+        del f["davis/right"].attrs["sensor_size"]
+    with MvsecData(no_frames, "right") as r:
+        assert r.sensor_size == (260, 346)  # the reader's default when nothing says otherwise
+    assert check_stereo_file(no_frames)[0] == _dataset(seq).left.sensor_sizes[0] != (260, 346)
+    ds = _dataset(seq, files=no_frames)
+    assert ds._reader("right", 0).sensor_size == ds.left.sensor_sizes[0]
+    assert ds[0]["right"]["x"].shape[0] > 0
 
 
 def test_unsynchronised_or_truncated_right_events(seq, tmp_path):
@@ -100,6 +113,17 @@ def test_unsynchronised_or_truncated_right_events(seq, tmp_path):
     short = _copy_events(paths["data"], tmp_path / "short_data.hdf5", right_fn=lambda e: e[: len(e) // 2])
     with pytest.raises(MvsecFormatError, match=r"short_data.hdf5: davis/right/events: span .*0\.1\d\d s\)"):
         check_stereo_file(short)
+    # a gap in the right stream, its ends kept (so the spans agree): named with its times
+
+    def gap(e):
+        t = e[:, 2]
+        a, b = np.quantile(t, [0.3, 0.8])
+        return e[(t < a) | (t > b)]
+
+    holed = _copy_events(paths["data"], tmp_path / "holed_data.hdf5", right_fn=gap)
+    with pytest.raises(MvsecFormatError, match=r"holed_data.hdf5: davis/right/events: 0 events in "
+                                               r"\[[\d.]+, [\d.]+\] s, where .* has \d+ .*a gap in the right"):
+        _dataset(seq, files=holed)
     # left and right from separate files: the right file named in the error
     right_file = _copy_events(paths["data"], tmp_path / "r_data.hdf5", right_fn=shifted)
     with pytest.raises(MvsecFormatError, match=r"r_data.hdf5: davis/right/events"):
@@ -127,7 +151,8 @@ def test_calibration_without_baseline(seq, tmp_path):
     with pytest.raises(ValueError, match="baseline_m must be > 0"):
         StereoEventWindowDataset(paths["data"], left, left, num_events=800, crop=CROP)
     wrong = PinholeCamera(left.fx, left.fy, left.cx, left.cy, (260, 346))
-    with pytest.raises(ValueError, match="wrong calibration"):
+    name = Path(paths["data"]).name
+    with pytest.raises(ValueError, match=rf"StereoEventWindowDataset: .*{name}: .*wrong calibration"):
         StereoEventWindowDataset(paths["data"], wrong, right, num_events=800, crop=CROP)
 
 

@@ -105,3 +105,24 @@ def test_cli_train_and_predict_egodepth(trained, tmp_path, capsys):
     assert json.loads((tmp_path / "r4" / "config.json").read_text())["init_checkpoint"] == str(run / "checkpoint.pt")
     assert main(["train", "--data", str(seq["data"]), "--out", str(tmp_path / "r5"), "--init", "x"]) == 2
     assert "--init applies to --model egodepth" in capsys.readouterr().err
+
+
+def test_a_calibration_of_another_size_is_named(trained, tmp_path, capsys):
+    from eval.simulator import simulate
+
+    seq, ckpt = trained
+    other = simulate("outdoor_driving", tmp_path / "half", duration_s=0.2, seed=2, progress=False, camera_scale=0.5)
+    with pytest.raises(ValueError, match=r"the checkpoint's training cameras \(.*\): .*wrong calibration for "
+                                         r".*sim_outdoor_driving_s2_data.hdf5; pass the data's own calibration"):
+        predict_egodepth(ckpt, other["data"], 1, tmp_path / "p.h5", progress=False)
+    assert not (tmp_path / "p.h5").exists()
+    # with the data's own calibration it predicts
+    out = predict_egodepth(ckpt, other["data"], 1, tmp_path / "q.h5", calib=other["calib_dir"], progress=False)
+    assert len(read_result(out, load_flow=False)) > 0
+    with pytest.raises(ValueError, match=r"--calib .*camchain.*: .*wrong calibration"):
+        predict_egodepth(ckpt, other["data"], 1, tmp_path / "p.h5", calib=seq["calib_dir"], progress=False)
+    cfg = EgoDepthConfig(num_events=800, crop=CROP, num_bins=5, batch_size=2, steps=1, census_window=3,
+                         calib=str(seq["calib_dir"]))
+    with pytest.raises(ValueError, match=r"calibration .*camchain.*: StereoEventWindowDataset: .*"
+                                         r"sim_outdoor_driving_s2_data.hdf5: .*wrong calibration"):
+        train_egodepth(cfg, other["data"], tmp_path / "run", progress=False)

@@ -170,3 +170,100 @@ def test_set_bad_items(sim, tmp_path, capsys, item, message):
     rc, _, err = cli(capsys, "solve", sim["data"], "--out", out, "--method", "egomotion", "--calib",
                      sim["calib_dir"], "--no-progress", "--set", item)
     assert rc == 2 and message in err and not out.exists()
+
+
+def _copy_with(src, dst, edit):
+    """A copy of the HDF5 file ``src`` at ``dst``, changed by ``edit(h5py.File)``."""
+    import shutil
+
+    import h5py
+
+    shutil.copyfile(src, dst)
+    with h5py.File(dst, "r+") as f:
+        edit(f)
+    return dst
+
+
+def test_stereo_needs_the_right_cameras_events_up_front(sim, tmp_path, capsys):
+    def drop_right(f):
+        del f["davis/right"]
+
+    def empty_right(f):
+        del f["davis/right/events"]
+        f["davis/right"].create_dataset("events", shape=(0, 4), dtype="f8")
+
+    for name, edit, message in (("noright", drop_right, "camera 'right' absent"),
+                                ("emptyright", empty_right, "davis/right/events holds no events")):
+        data = _copy_with(sim["data"], tmp_path / f"{name}_data.hdf5", edit)
+        out = tmp_path / f"{name}.h5"
+        rc, _, err = cli(capsys, "solve", data, "--out", out, "--method", "stereo-egomotion", "--calib",
+                         sim["camchain"], "--no-progress", "--frame-step", 6)
+        assert rc == 2 and "needs the right camera's events" in err and message in err, err
+        assert not out.exists() and not (tmp_path / f"{name}.h5.parts").exists()
+
+
+def test_a_corrupt_row_flags_its_window_and_the_run_goes_on(sim, tmp_path, capsys):
+    def nan_row(f):
+        ev = f["davis/left/events"]
+        ev[ev.shape[0] // 2, 0] = np.nan  # a row in the middle of the sequence
+
+    data = _copy_with(sim["data"], tmp_path / "nan_data.hdf5", nan_row)
+    out = tmp_path / "nan.h5"
+    rc, stdout, err = cli(capsys, "solve", data, "--out", out, "--method", "rotation", "--calib", sim["calib_dir"],
+                          "--no-progress")
+    assert rc == 0, err
+    res = read_result(out, load_flow=False)
+    bad = [k for k, s in enumerate(res.status) if s.startswith("invalid_events")]
+    assert len(bad) == 1 and sum(s == "ok" for s in res.status) >= len(res) - 2
+    status = res.status[bad[0]]
+    assert "nan_data.hdf5: davis/left/events: rows [" in status and "holds 1 NaN/inf" in status
+    assert f"first invalid_events (window {bad[0]}): {status}" in stdout
+
+
+def test_every_window_failing_is_an_error(sim, tmp_path, capsys, monkeypatch):
+    from cmax.egomotion import RotationSolver
+
+    def boom(self, events, t0_s, t1_s):
+        raise RuntimeError("boom")
+
+    monkeypatch.setattr(RotationSolver, "_solve", boom)
+    out = tmp_path / "boom.h5"
+    rc, stdout, err = cli(capsys, "solve", sim["data"], "--out", out, "--method", "rotation", "--calib",
+                          sim["calib_dir"], "--no-progress", "--frame-step", 3)
+    assert rc == 1 and "the solver failed on every window (the first, window 0: error: RuntimeError: boom)" in err
+    assert "first error (window 0): error: RuntimeError: boom" in stdout
+    assert all(s == "error: RuntimeError: boom" for s in read_result(out, load_flow=False).status)
+
+
+def test_monocular_methods_take_a_one_camera_calibration(sim, tmp_path, capsys):
+    mono = tmp_path / "camchain-mono.yaml"
+    mono.write_text(open(sim["camchain"]).read().split("cam1:")[0])
+    out = tmp_path / "rot.h5"
+    rc, _, err = cli(capsys, "solve", sim["data"], "--out", out, "--method", "rotation", "--calib", mono,
+                     "--no-progress", "--frame-step", 6)
+    assert rc == 0, err
+    assert read_result(out, load_flow=False).attrs["calibration_file"] == str(mono.resolve())
+    rc, _, err = cli(capsys, "solve", sim["data"], "--out", tmp_path / "st.h5", "--method", "stereo-egomotion",
+                     "--calib", mono, "--no-progress", "--frame-step", 6)
+    assert rc == 2 and "missing key cam1" in err
+
+
+def test_calibration_errors_name_the_camera(sim, tmp_path, capsys):
+    import dataclasses
+
+    from eval.calibration import read_camchain
+
+    st = read_camchain(sim["camchain"])
+    bare = write_camchain(tmp_path / "camchain-bare.yaml", dataclasses.replace(
+        st, right=dataclasses.replace(st.right, projection_matrix=None, rectification_matrix=None)))
+    rc, _, err = cli(capsys, "solve", sim["data"], "--out", tmp_path / "a.h5", "--method", "stereo-egomotion",
+                     "--calib", bare, "--no-progress")
+    assert rc == 2 and "cam1: the calibration has no rectified projection_matrix" in err
+    assert err.count(str(bare)) == 1  # the path once
+    p = st.right.projection_matrix.copy()
+    p[0, 3] = 0.0
+    flat = write_camchain(tmp_path / "camchain-flat.yaml",
+                          dataclasses.replace(st, right=dataclasses.replace(st.right, projection_matrix=p)))
+    rc, _, err = cli(capsys, "solve", sim["data"], "--out", tmp_path / "b.h5", "--method", "stereo-egomotion",
+                     "--calib", flat, "--no-progress")
+    assert rc == 2 and "the right camera (cam1) needs a positive baseline" in err and "got 0 m" in err
