@@ -45,6 +45,11 @@ def _mean(values: np.ndarray) -> float:
     return float(finite.mean()) if finite.size else float("nan")
 
 
+def _number(value) -> float:
+    """A metric of metrics.json as a float: NaN where it is missing or null (no window scored)."""
+    return float("nan") if value is None else float(value)
+
+
 def _row(values) -> str:
     return "| " + " | ".join(values) + " |"
 
@@ -82,10 +87,10 @@ def main(argv=None) -> int:
             status = read_result(pred, load_flow=False).status
             windows = len(MvsecData(data, "left").frame_windows(dt, FRAME_STEP))
             key = "rotation" if args.method == "rotation" else "egomotion"
-            e = m.get(key, {})
-            arpe = float(e.get("arpe_deg", float("nan")))
-            arre = float(e.get("arre_rad", float("nan")))
-            aee = float(m.get("sequence_metrics", {}).get("aee", float("nan")))  # NaN: no window scored
+            e = m.get(key) or {}
+            # NaN where no window was scored (the metric absent, or null in metrics.json)
+            arpe, arre = (_number(e.get(k)) for k in ("arpe_deg", "arre_rad"))
+            aee = _number((m.get("sequence_metrics") or {}).get("aee"))
             table.append((seed, arpe, arre, aee))
             print(_row([str(seed), f"{scene} dt = {dt}", f"{sum(s == 'ok' for s in status)} / {len(status)}",
                         f"{arpe:.2f}", f"{arre:.4f}", f"{aee:.3f}", f"{seconds / max(1, windows):.2f}"]), flush=True)

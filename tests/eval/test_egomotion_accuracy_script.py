@@ -44,11 +44,15 @@ def test_rows_means_and_settings(folder, capsys):
 
 
 def test_rotation_has_no_arpe(folder, capsys):
-    assert main(["--out", str(folder), "--seeds", "1", "--cases", "outdoor_driving:4", "--method", "rotation"]) == 0
+    assert main(["--out", str(folder), "--seeds", "1", "--cases", "outdoor_driving:4", "outdoor_driving:1",
+                 "--method", "rotation"]) == 0
     out = capsys.readouterr().out
-    row = _rows(out, "| 1 |")[0]
+    row, unscored = _rows(out, "| 1 |")
     assert row[3] == "nan" and 0 <= float(row[4]) < 1
-    assert _rows(out, "| mean |")[0][3] == "nan"
+    # dt = 1: no window scored, the rotation metrics null in metrics.json: nan, not a crash
+    assert unscored[2] == "0 / 4" and unscored[3] == unscored[4] == unscored[5] == "nan"
+    mean = _rows(out, "| mean |")[0]
+    assert mean[3] == "nan" and float(mean[4]) == pytest.approx(float(row[4]), abs=6e-5)
 
 
 @pytest.mark.parametrize(("argv", "message"), [
