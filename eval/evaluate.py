@@ -60,7 +60,9 @@ Optional depth and egomotion (used when the result file has these extra per-wind
 
 * ``depth_m`` (K, H, W) metres, or ``inverse_depth`` (K, H, W) 1/m (``depth = 1 / inverse_depth``;
   non-positive values are infinite depth): compared with the GT depth frame nearest to ``t0``
-  (within half a GT depth interval) over pixels with events, at 10/20/30 m
+  (within half a GT depth interval; ``depth_image_raw`` where the GT file has it, since predictions
+  and events are on the raw, unrectified pixel grid, else ``depth_image_rect``; recorded as
+  ``depth_details["gt_key"]``) over pixels with events, at 10/20/30 m
   (:func:`eval.metrics.depth_errors`, MVSEC.md section 5). Depth is scored on the windows whose
   flow is (status ``ok``), and also on those flagged :data:`DEPTH_ONLY_STATUSES` (the stereo solver's
   ``no_motion_depth``: the camera barely moves, the depth is metric from stereo matching alone);
@@ -475,9 +477,10 @@ class _Parts:
 DEPTH_ONLY_STATUSES = (NO_MOTION_DEPTH,)
 
 
-def _depth_frame(inp: _Inputs, k: int, key: str, dts: np.ndarray, half: float):
+def _depth_frame(inp: _Inputs, k: int, key: str, dts: np.ndarray, half: float, raw: bool):
     """(predicted depth [m], GT depth [m], event mask) of window ``k`` (the GT depth frame nearest its
-    start), or None where no GT depth frame is within half a depth period or the window has no event."""
+    start; ``raw``: from ``depth_image_raw``), or None where no GT depth frame is within half a depth
+    period or the window has no event."""
     t0, t1, _, e0, e1 = inp.window(k)
     j = int(np.argmin(np.abs(dts - t0)))
     if abs(dts[j] - t0) > half or e1 <= e0:
@@ -488,17 +491,24 @@ def _depth_frame(inp: _Inputs, k: int, key: str, dts: np.ndarray, half: float):
             pred = np.where(pred > 0, 1.0 / pred, np.inf)
     ev = inp.events(e0, e1)
     mask = event_count_image(ev.x, ev.y, inp.sensor_size) > 0
-    return pred, inp.gt.depth(j), mask
+    return pred, inp.gt.depth(j, raw=raw), mask
 
 
 def _depth_times(inp: _Inputs):
-    """(GT depth timestamps, half their median spacing), or None without GT depth."""
-    if not isinstance(inp.gt, MvsecGT) or not inp.gt.has("depth_image_rect"):
+    """(GT depth timestamps, half their median spacing, whether they are ``depth_image_raw``'s), or None
+    without GT depth. The raw grid's GT is preferred: the predictions and the event mask are indexed by
+    the events' own pixels, which ``cmax solve`` and ``cmax predict`` do not rectify (on the simulator's
+    files, which hold only ``depth_image_rect``, the rectification is the identity; on MVSEC's it moves
+    a pixel by up to tens of pixels)."""
+    if not isinstance(inp.gt, MvsecGT):
         return None
-    dts = inp.gt.depth_ts
+    raw = inp.gt.has("depth_image_raw")
+    if not raw and not inp.gt.has("depth_image_rect"):
+        return None
+    dts = inp.gt.depth_raw_ts if raw else inp.gt.depth_ts
     if dts.size == 0:
         return None
-    return dts, 0.5 * float(np.median(np.diff(dts))) if dts.size > 1 else float("inf")
+    return dts, 0.5 * float(np.median(np.diff(dts))) if dts.size > 1 else float("inf"), raw
 
 
 def _evaluate_depth(inp: _Inputs, ks: list[int], key: str) -> dict | None:
@@ -515,12 +525,13 @@ def _evaluate_depth(inp: _Inputs, ks: list[int], key: str) -> dict | None:
             per_frame.append(depth_errors(*frame, _DEPTH_THRESHOLDS))
         except MetricsError:
             skipped["nonfinite_prediction"] = skipped.get("nonfinite_prediction", 0) + 1
+    gt_key = "depth_image_raw" if times[2] else "depth_image_rect"
     if not per_frame:
-        return {"details": {"source_key": key, "n_frames": 0, "skipped": skipped}}
+        return {"details": {"source_key": key, "gt_key": gt_key, "n_frames": 0, "skipped": skipped}}
     agg = aggregate_depth_errors(per_frame)
     return {"depth": {str(int(c)): v["error_m"] for c, v in agg.items()},
-            "details": {"source_key": key, "per_threshold": {str(int(c)): v for c, v in agg.items()},
-                        "skipped": skipped}}
+            "details": {"source_key": key, "gt_key": gt_key,
+                        "per_threshold": {str(int(c)): v for c, v in agg.items()}, "skipped": skipped}}
 
 
 def _depth_figures(inp: _Inputs, ks: list[int], key: str, out_dir: Path, count: int, sequence: str,
@@ -643,6 +654,23 @@ def _window_figures(inp: _Inputs, records: dict, protocol, outdoor, out_dir: Pat
 
 # ------------------------------------------------------------------------------------------ runner
 
+def _warn_outside_flow_region(attrs: dict, region: np.ndarray, protocol: str) -> None:
+    """Warn where the protocol scores pixels outside the result's ``flow_region`` (``cmax predict``'s crop,
+    with zero flow written outside it: ``flow_outside_region = "zero"``), which then count as zero flow."""
+    box = attrs.get("flow_region")
+    if box is None or attrs.get("flow_outside_region") != "zero":
+        return
+    x0, y0, w, h = (int(v) for v in box)
+    inside = np.zeros_like(region)
+    inside[max(y0, 0):y0 + h, max(x0, 0):x0 + w] = True
+    outside = int(np.count_nonzero(region & ~inside))
+    if outside:
+        warnings.warn(f"the result's flow covers only its flow_region (x0, y0, w, h) = ({x0}, {y0}, {w}, {h}), "
+                      f"zero outside; protocol {protocol!r} scores {outside} pixels outside it, as zero flow "
+                      "(use the evflownet protocol, whose crop is the central 256 x 256, or predict with "
+                      "--full-sensor)", stacklevel=3)
+
+
 def evaluate_flow(data_path, gt_path, pred_path, dt: int, protocol: str | FlowProtocol = "standard",
                   out_dir=None, method: str | None = None, sequence: str | None = None, resume: bool = False,
                   progress: bool = True, *, camera: str = "left", section: str = "auto", figures: int = 3,
@@ -698,9 +726,10 @@ def evaluate_flow(data_path, gt_path, pred_path, dt: int, protocol: str | FlowPr
         method = method or str(inp.pred.attrs.get("method") or inp.pred_path.stem)
         outdoor = is_outdoor(sequence)
         try:
-            protocol.region_mask(inp.sensor_size, outdoor)
+            region = protocol.region_mask(inp.sensor_size, outdoor)
         except ProtocolError as exc:
             raise EvaluationError(f"protocol {protocol.name!r}: {exc}") from exc
+        _warn_outside_flow_region(inp.pred.attrs, region, protocol.name)
         sec = None
         sec_info = None
         if section == "auto" and sequence in EVALUATED_SECTIONS:

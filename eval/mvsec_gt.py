@@ -221,6 +221,11 @@ class MvsecGT:
     def depth_ts(self) -> np.ndarray:
         return self._ts("depth_image_rect_ts", "depth_image_rect")
 
+    @property
+    def depth_raw_ts(self) -> np.ndarray:
+        """Timestamps of ``depth_image_raw`` (``depth_image_raw_ts``)."""
+        return self._ts("depth_image_raw_ts", "depth_image_raw")
+
     def depth(self, i: int, *, raw: bool = False) -> np.ndarray:
         """(H, W) float32 depth in metres of frame i (rectified; ``raw=True`` for ``depth_image_raw``)."""
         key = "depth_image_raw" if raw else "depth_image_rect"

@@ -4,6 +4,7 @@ resume, metrics.json for the tables, figures, the depth and egomotion hooks."""
 from __future__ import annotations
 
 import json
+import warnings
 
 import numpy as np
 import pytest
@@ -14,7 +15,7 @@ from cmax.mvsec import MvsecData, write_mvsec_data
 from cmax.result_file import SolveResult, write_result
 from eval.evaluate import EvaluationError, evaluate_flow, match_frame_windows, sequence_name_from_path
 from eval.mvsec_gt import write_mvsec_gt
-from eval.protocols import EvaluatedSection, get_protocol
+from eval.protocols import EvaluatedSection, FlowProtocol, get_protocol
 from eval.tables import load_results
 
 H, W = 30, 40
@@ -34,7 +35,7 @@ def gt_pose(t):
 
 
 def make_sequence(tmp_path, name="seq", frames=17, size=(H, W), gt_shift=0.0, gt_span=None, event_gap=None,
-                  seed=0, depth_m=5.0):
+                  seed=0, depth_m=5.0, raw_depth_m=None):
     """Tiny MVSEC-layout data + GT with constant GT flow V [px/s] everywhere.
 
     Frames at about 32 Hz (jittered), GT at 20 Hz covering all frames (or ``gt_span`` = (t0, t1) seconds
@@ -63,9 +64,10 @@ def make_sequence(tmp_path, name="seq", frames=17, size=(H, W), gt_shift=0.0, gt
     flow[:, 0] = V[0] * 0.05
     flow[:, 1] = V[1] * 0.05
     poses = np.stack([gt_pose(s - gt_shift) for s in gt_ts])
+    raw = None if raw_depth_m is None else np.full((gt_ts.size, h, w), raw_depth_m)
     gt = write_mvsec_gt(tmp_path / f"{name}_gt.hdf5", depth_image_rect=np.full((gt_ts.size, h, w), depth_m),
                         depth_image_rect_ts=gt_ts, pose=poses, pose_ts=gt_ts, flow_dist=flow,
-                        flow_dist_ts=gt_ts)
+                        flow_dist_ts=gt_ts, depth_image_raw=raw)
     return {"data": data, "gt": gt, "events": events, "frame_ts": frame_ts, "gt_ts": gt_ts}
 
 
@@ -428,6 +430,33 @@ def test_depth_hook(seq, tmp_path):
     assert depth_figs == ["figures/depth_00000.png", "figures/depth_00015.png"]
     for rel in depth_figs:
         assert (tmp_path / "out3" / rel).read_bytes()[:8] == PNG
+
+
+def test_depth_is_scored_on_the_raw_grid_when_the_gt_has_it(tmp_path):
+    """The predictions are indexed by the events' own (unrectified) pixels: ``depth_image_raw`` is their
+    GT where the file holds it (here 6 m, against 5 m on the rectified grid)."""
+    seq = make_sequence(tmp_path, raw_depth_m=6.0)
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V,
+                     extras={"depth_m": np.full((16, H, W), 5.5, np.float32)})
+    m = run(seq, pred, tmp_path / "out")
+    assert m["depth"]["10"] == pytest.approx(0.5) and m["depth_details"]["gt_key"] == "depth_image_raw"
+    exact = make_pred(tmp_path / "e.h5", seq["data"], 1, lambda k, t0, t1: V,
+                      extras={"depth_m": np.full((16, H, W), 6.0, np.float32)})
+    assert run(seq, exact, tmp_path / "out2")["depth"]["10"] == pytest.approx(0.0, abs=1e-6)
+    plain = make_sequence(tmp_path / "plain")
+    assert run(plain, pred, tmp_path / "out3", check_names=False)["depth_details"]["gt_key"] == "depth_image_rect"
+
+
+def test_crop_only_flow_under_a_full_frame_protocol_warns(seq, tmp_path):
+    box = [2, 1, W - 4, H - 2]  # x0, y0, w, h: cmax predict's crop, zero flow outside
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V,
+                     attrs={"flow_region": box, "flow_outside_region": "zero"})
+    with pytest.warns(UserWarning, match=r"flow_region \(x0, y0, w, h\) = \(2, 1, .*scores \d+ pixels outside"):
+        run(seq, pred, tmp_path / "out")
+    inside = FlowProtocol("inside", crop=(1, 2, H - 2, W - 4))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        run(seq, pred, tmp_path / "out2", protocol=inside)  # a protocol inside the region: no warning
 
 
 def test_depth_of_no_motion_depth_windows_is_scored_alone(seq, tmp_path):
