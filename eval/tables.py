@@ -63,22 +63,34 @@ class TableError(ValueError):
 
 @dataclass
 class FlowRow:
-    """One method's flow figures: ``results[(sequence, dt)] = (aee_px, outlier_pct)``."""
+    """One method's flow figures: ``results[(sequence, dt)] = (aee_px, outlier_pct)``; ``coverage[(sequence,
+    dt)] = (windows scored, windows evaluated)`` where the metrics file says."""
 
     method: str
     results: dict = field(default_factory=dict)
     published: bool = False
     protocol: str | None = None
+    coverage: dict = field(default_factory=dict)
 
 
 @dataclass
 class EgomotionRow:
-    """``results[sequence] = (arpe_deg, arre_rad)``; ``arre_norm`` states the ARRE norm (None: not stated)."""
+    """``results[sequence] = (arpe_deg, arre_rad)``; ``arre_norm`` states the ARRE norm (None: not stated);
+    ``coverage[sequence] = (windows scored, windows evaluated)`` where the metrics file says."""
 
     method: str
     results: dict = field(default_factory=dict)
     published: bool = False
     arre_norm: str | None = None
+    coverage: dict = field(default_factory=dict)
+
+
+def _coverage_note(partial: list[str]) -> str:
+    """The caption's sentence on cells that average over fewer windows than were evaluated."""
+    if not partial:
+        return ""
+    return (" Cells over part of the windows (a flagged window, or one the metric cannot score, is left "
+            "out; scored / evaluated): " + "; ".join(partial) + ".")
 
 
 @dataclass
@@ -202,6 +214,7 @@ def flow_table(rows: Iterable[FlowRow], fmt: str = "markdown", include_published
     rows = list(rows) + (list(PUBLISHED_FLOW) if include_published else [])
     protocols = sorted({r.protocol for r in rows if r.protocol})
     blocks = []
+    partial: list[str] = []
     for dt in dts:
         body = []
         for r in rows:
@@ -211,6 +224,9 @@ def flow_table(rows: Iterable[FlowRow], fmt: str = "markdown", include_published
             for seq in sequences:
                 aee, out = r.results.get((seq, int(dt)), (None, None))
                 cells += [_cell(aee, aee_digits), _cell(out, outlier_digits)]
+                n, total = r.coverage.get((seq, int(dt)), (0, 0))
+                if aee is not None and n < total:
+                    partial.append(f"{r.method}, {seq}, dt = {dt}: {n} / {total}")
             body.append(cells)
         blocks.append((f"dt = {dt} frame" + ("s" if dt != 1 else ""), body))
     caption = ("AEE in pixels; % outlier per the protocol (standard: share of pixels with EE > 3 px; "
@@ -219,6 +235,7 @@ def flow_table(rows: Iterable[FlowRow], fmt: str = "markdown", include_published
         caption += " Protocol: " + ", ".join(protocols) + "."
     if include_published:
         caption += " Published rows: numbers as reported in the papers (Zhu et al. 2019)."
+    caption += _coverage_note(partial)
     return _render([(s, 2) for s in sequences], ["AEE", "% Outlier"] * len(sequences), blocks, fmt, caption)
 
 
@@ -227,17 +244,22 @@ def egomotion_table(rows: Iterable[EgomotionRow], fmt: str = "markdown", include
     """ARPE (deg) and ARRE (rad) per sequence, a row per method; ARRE norms are stated in the caption."""
     rows = list(rows) + (list(PUBLISHED_EGOMOTION) if include_published else [])
     body = []
+    partial: list[str] = []
     for r in rows:
         cells = [_label(r.method, r.published)]
         for seq in sequences:
             arpe, arre = r.results.get(seq, (None, None))
             cells += [_cell(arpe, 2), _cell(arre, 5)]
+            n, total = r.coverage.get(seq, (0, 0))
+            if arpe is not None and n < total:
+                partial.append(f"{r.method}, {seq}: {n} / {total}")
         body.append(cells)
     norms = sorted({f"{r.method}: {r.arre_norm}" for r in rows if r.arre_norm})
     caption = "ARPE in degrees, ARRE in radians."
     if norms:
         caption += (" ARRE norm (angle = rotation angle, frobenius = sqrt(2) x angle): "
                     + "; ".join(norms) + ".")
+    caption += _coverage_note(partial)
     return _render([(s, 2) for s in sequences], ["ARPE (deg)", "ARRE (rad)"] * len(sequences),
                    [(None, body)], fmt, caption)
 
@@ -273,6 +295,15 @@ class Results:
 #: how to keep two evaluations of one method, sequence and dt apart (the duplicate-row errors)
 _RENAME = ("; give the evaluations different method names (`cmax evaluate --method NAME`, "
            "the metrics file's 'method'), or pass only one of them")
+
+
+def _windows_evaluated(data: dict) -> int | None:
+    """The windows a metrics file's evaluation went over (its flow figures' count, scored or not)."""
+    for key in ("sequence_metrics", "flow_not_evaluated"):
+        total = (data.get(key) or {}).get("n_windows_total")
+        if total is not None:
+            return int(total)
+    return None
 
 
 def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Results:
@@ -331,6 +362,8 @@ def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Resu
                 if row.protocol != proto and not allow_mixed_protocols:
                     raise TableError(f"{path}: method {method} mixes protocols {row.protocol!r} and {proto!r}")
                 row.results[(seq, dt)] = (float(m["aee"]), float(m["outlier_pct"]))
+                if "n_windows" in m and "n_windows_total" in m:
+                    row.coverage[(seq, dt)] = (int(m["n_windows"]), int(m["n_windows_total"]))
             if "egomotion" in data:
                 e = data["egomotion"]
                 key = ("ego", method, seq)
@@ -339,6 +372,9 @@ def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Resu
                 seen[key] = path
                 row_e = ego.setdefault(method, EgomotionRow(method, arre_norm=e.get("arre_norm")))
                 row_e.results[seq] = (float(e["arpe_deg"]), float(e["arre_rad"]))
+                total = _windows_evaluated(data)
+                if "n_windows" in e and total is not None:
+                    row_e.coverage[seq] = (int(e["n_windows"]), total)
             if "depth" in data:
                 key = ("depth", method, seq)
                 if key in seen:

@@ -161,3 +161,28 @@ def test_bad_field_types_are_table_errors(tmp_path):
         {"method": "m", "sequence": "s", "egomotion": {"arpe_deg": 1.0}}))
     with pytest.raises(TableError, match="arre_rad"):
         load_results([folder])
+
+
+def test_partial_coverage_is_stated(tmp_path):
+    def write(name, method, n, total, ego_n):
+        d = tmp_path / name
+        d.mkdir()
+        (d / "metrics.json").write_text(json.dumps({
+            "method": method, "sequence": "indoor_flying1", "dt": 1,
+            "sequence_metrics": {"aee": 0.5, "outlier_pct": 1.0, "n_windows": n, "n_windows_total": total},
+            "egomotion": {"arpe_deg": 5.0, "arre_rad": 0.001, "n_windows": ego_n}}))
+
+    write("a", "full", 16, 16, 16)
+    write("b", "gappy", 12, 16, 11)
+    res = load_results([tmp_path])
+    assert res.flow[1].coverage == {("indoor_flying1", 1): (12, 16)}
+    assert res.egomotion[1].coverage == {"indoor_flying1": (11, 16)}
+    flow = flow_table(res.flow)
+    assert ("Cells over part of the windows (a flagged window, or one the metric cannot score, is left out; "
+            "scored / evaluated): gappy, indoor_flying1, dt = 1: 12 / 16.") in flow
+    assert "full," not in flow
+    ego = egomotion_table(res.egomotion, sequences=("indoor_flying1",))
+    assert "gappy, indoor_flying1: 11 / 16." in ego and "full," not in ego
+    # every window scored: no note
+    assert "part of the windows" not in (flow_table(res.flow[:1])
+                                         + egomotion_table(res.egomotion[:1], sequences=("indoor_flying1",)))
