@@ -63,7 +63,9 @@ Optional depth and egomotion (used when the result file has these extra per-wind
   (within half a GT depth interval; ``depth_image_raw`` where the GT file has it, since predictions
   and events are on the raw, unrectified pixel grid, else ``depth_image_rect``; recorded as
   ``depth_details["gt_key"]``) over pixels with events, at 10/20/30 m
-  (:func:`eval.metrics.depth_errors`, MVSEC.md section 5). Depth is scored on the windows whose
+  (:func:`eval.metrics.depth_errors`, MVSEC.md section 5; a NaN/inf prediction at a pixel scored at
+  a threshold leaves the frame out of that threshold's mean only, counted in
+  ``depth_details["skipped"]["nonfinite_prediction_<c>m"]``). Depth is scored on the windows whose
   flow is (status ``ok``), and also on those flagged :data:`DEPTH_ONLY_STATUSES` (the stereo solver's
   ``no_motion_depth``: the camera barely moves, the depth is metric from stereo matching alone);
   ``depth_details["n_depth_only_windows"]`` counts the latter.
@@ -521,12 +523,17 @@ def _evaluate_depth(inp: _Inputs, ks: list[int], key: str) -> dict | None:
         if frame is None:
             skipped["no_gt_depth_or_events"] = skipped.get("no_gt_depth_or_events", 0) + 1
             continue
-        try:
-            per_frame.append(depth_errors(*frame, _DEPTH_THRESHOLDS))
-        except MetricsError:
-            skipped["nonfinite_prediction"] = skipped.get("nonfinite_prediction", 0) + 1
+        # per threshold: a NaN/inf prediction at a pixel scored only at 30 m leaves the frame's 10 m figure
+        scores = {}
+        for c in _DEPTH_THRESHOLDS:
+            try:
+                scores.update(depth_errors(*frame, (c,)))
+            except MetricsError:
+                name = f"nonfinite_prediction_{int(c)}m"
+                skipped[name] = skipped.get(name, 0) + 1
+        per_frame.append(scores)
     gt_key = "depth_image_raw" if times[2] else "depth_image_rect"
-    if not per_frame:
+    if not any(per_frame):
         return {"details": {"source_key": key, "gt_key": gt_key, "n_frames": 0, "skipped": skipped}}
     agg = aggregate_depth_errors(per_frame)
     return {"depth": {str(int(c)): v["error_m"] for c, v in agg.items()},

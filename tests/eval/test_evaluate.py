@@ -534,3 +534,20 @@ def test_section_that_the_gt_cannot_hold(seq, tmp_path):
     with pytest.raises(EvaluationError, match="section start frame 60 outside.*--all-windows"):
         run(seq, pred, tmp_path / "out", sequence="indoor_flying1")
     assert run(seq, pred, tmp_path / "out", sequence="indoor_flying1", section="all")["section"] is None
+
+
+def test_a_nonfinite_depth_leaves_only_its_thresholds(tmp_path):
+    import h5py
+
+    seq = make_sequence(tmp_path)
+    with h5py.File(seq["gt"], "r+") as f:
+        f["davis/left/depth_image_rect"][:, 0, :] = 25.0  # one row far away: scored only at 30 m
+    depth = np.full((16, H, W), 5.5, np.float32)
+    depth[0, 0, :] = np.inf  # window 0: no depth on that row
+    m = run(seq, make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V, extras={"depth_m": depth}),
+            tmp_path / "out")
+    d = m["depth_details"]
+    assert d["skipped"] == {"nonfinite_prediction_30m": 1}
+    assert d["per_threshold"]["10"]["n_frames"] == d["per_threshold"]["20"]["n_frames"] == 16
+    assert d["per_threshold"]["30"]["n_frames"] == 15
+    assert m["depth"]["10"] == pytest.approx(0.5) and m["depth"]["20"] == pytest.approx(0.5)
