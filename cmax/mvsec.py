@@ -373,7 +373,7 @@ class MvsecData:
             if bad is not None:
                 warnings.warn(f"{self.path}: {_group_key(self.camera, 'image_raw_event_inds')}: frame {bad}: "
                               f"index {int(inds[bad])} is not the last event before the frame time "
-                              f"{ts[bad]!r} (expected searchsorted(t, ts) - 1); finding the windows' events "
+                              f"{float(ts[bad])!r} (expected searchsorted(t, ts) - 1); finding the windows' events "
                               "from the event times instead", stacklevel=2)
                 needed = sorted({j for i in frames for j in (i, i + dt)})
                 inds = inds.copy()
