@@ -163,11 +163,46 @@ def _cached_sequence(seq: DemoSequence, cache: Path, progress: bool) -> dict:
     return paths
 
 
-def _mvsec_inputs(root: Path) -> list[tuple[str, dict]]:
+def _sequence_problem(name: str, paths: dict, all_windows: bool) -> str | None:
+    """Why a sequence's files cannot give a table row (unreadable data or GT, or an evaluated section
+    outside its events), checked before anything is solved; None when they can."""
+    import numpy as np
+
+    from cmax.mvsec import MvsecData
+    from eval.mvsec_gt import MvsecGT
+    from eval.protocols import EVALUATED_SECTIONS, ProtocolError, section_time_range
+
+    try:
+        with MvsecData(paths["data"]) as d:
+            n = d.num_events
+            if n == 0:
+                return f"{paths['data']}: davis/left/events holds no events"
+            first, last = float(d.events_array(0, 1)[0, 2]), float(d.events_array(n - 1, n)[0, 2])
+        with MvsecGT(paths["gt"]) as gt:
+            gt_ts = np.asarray(gt.flow_dist_ts, dtype=np.float64)
+    except (OSError, ValueError) as exc:  # the readers' format errors are ValueErrors naming file and key
+        return str(exc)
+    if all_windows or name not in EVALUATED_SECTIONS:
+        return None
+    hint = "cmax demo --all-windows scores every window instead"
+    try:
+        t0, t1 = section_time_range(name, first_event_t_s=first, gt_ts=gt_ts)
+    except ProtocolError as exc:
+        return f"{paths['gt']}: {exc}; {hint}"
+    if not (t0 < last and t1 > first):
+        return (f"its evaluated section, [{t0:.3f}, {t1:.3f}] s, lies outside its events, [{first:.3f}, "
+                f"{last:.3f}] s; {hint}")
+    return None
+
+
+def _mvsec_inputs(root: Path, all_windows: bool = False) -> list[tuple[str, dict]]:
     """The MVSEC sequences present under ``root`` with their files; DemoError naming what is missing
-    when none is complete, a note for each incomplete one."""
+    when none is complete, a note for each incomplete one. Each sequence's data, GT, evaluated section
+    and calibration are checked here, before anything is solved."""
+    from eval.calibration import CalibrationError, find_camchain
+
     if not root.is_dir():
-        raise DemoError(f"--mvsec {root}: no such folder")
+        raise DemoError(f"--mvsec {root}: " + ("not a folder" if root.exists() else "no such folder"))
     found, missing = [], []
     for name in MVSEC_SEQUENCES:
         scene = re.sub(r"\d+$", "", name)
@@ -178,15 +213,25 @@ def _mvsec_inputs(root: Path) -> list[tuple[str, dict]]:
         if lacking:
             missing.append(f"{name} (missing {', '.join(lacking)})")
             continue
+        problem = _sequence_problem(name, paths, all_windows)
+        if problem is not None:
+            missing.append(f"{name} ({problem})")
+            continue
         if paths["calib"] is None:
             _say(f"cmax demo: note: {name}: no calibration folder ({calib[0].name}/ or {calib[1].name}/ with "
                  "camchain-*.yaml); the egomotion solver is skipped for it")
+        else:
+            try:
+                find_camchain(paths["calib"])
+            except CalibrationError as exc:
+                _say(f"cmax demo: note: {name}: {exc}; the egomotion solver is skipped for it")
+                paths["calib"] = None
         found.append((name, paths))
     if missing and found:
         _say("cmax demo: note: skipping " + "; ".join(missing))
     if not found:
         raise DemoError(f"--mvsec {root}: none of {', '.join(MVSEC_SEQUENCES)} is complete: " + "; ".join(missing)
-                        + " (each needs <seq>_data.hdf5 and <seq>_gt.hdf5; see ../shared/MVSEC.md)")
+                        + " (each needs <seq>_data.hdf5 and <seq>_gt.hdf5; README.md, `cmax demo --mvsec`)")
     return found
 
 
@@ -308,7 +353,7 @@ def _has_right_events(data) -> bool:
         return False
 
 
-def _tables(out: Path, names: list[str]) -> str:
+def _tables(out: Path, names: list[str], note: str | None = None) -> str:
     from eval.tables import load_results, results_tables, write_text_atomic
 
     res = load_results([out / "eval"])
@@ -316,6 +361,8 @@ def _tables(out: Path, names: list[str]) -> str:
     for rows in (res.flow, res.egomotion, res.depth):
         rows.sort(key=lambda r: _SLUGS.get(r.method, "9_" + r.method))
     text = {fmt: results_tables(res, fmt, sequences=names) for fmt in ("markdown", "latex")}
+    if note:
+        text = {"markdown": text["markdown"] + f"\n{note}\n", "latex": text["latex"] + f"% {note}\n"}
     write_text_atomic(out / "tables.md", text["markdown"])
     write_text_atomic(out / "tables.tex", text["latex"])
     return text["markdown"]
@@ -378,10 +425,12 @@ def run_demo(out: str | Path = "demo_out", *, quick: bool = False, mvsec: str | 
                         "with cmax train: learned/checkpoints/README.md)")
     if jobs < 1:
         raise DemoError(f"jobs must be >= 1, got {jobs}")
-    out.mkdir(parents=True, exist_ok=True)
     if mvsec is not None:
-        inputs = _mvsec_inputs(Path(mvsec))
-    else:
+        inputs = _mvsec_inputs(Path(mvsec), all_windows)  # checked before OUT is made or anything solved
+        if quick:
+            _say("cmax demo: note: --quick applies to the simulated default, not to --mvsec")
+    out.mkdir(parents=True, exist_ok=True)
+    if mvsec is None:
         plan = "custom" if sequences is not None else "quick" if quick else "full"
         seqs = tuple(sequences) if sequences is not None else DEMO_SEQUENCES[plan]
         if not seqs or len({s.name for s in seqs}) != len(seqs):
@@ -396,7 +445,16 @@ def run_demo(out: str | Path = "demo_out", *, quick: bool = False, mvsec: str | 
             EGODEPTH_SEQUENCES[plan] if sequences is None else None)
         if ego is not None and ego.name in {name for name, _ in inputs}:
             raise DemoError(f"egodepth_sequence {ego.name!r} has the name of a flow sequence")
-    shutil.rmtree(out / "eval", ignore_errors=True)  # the tables hold exactly this run's evaluations
+    # the tables hold exactly this run's evaluations: an earlier run's evaluations, tables and comparison
+    # figures go first (a run that then fails leaves none of them describing results it replaced)
+    stale = [p for p in (out / "eval", out / "tables.md", out / "tables.tex") if p.exists()]
+    stale += sorted((out / "figures").glob("*_comparison.png"))
+    if stale:
+        _say(f"cmax demo: replacing the evaluations, tables and comparison figures of an earlier run in {out}")
+    shutil.rmtree(out / "eval", ignore_errors=True)
+    for p in stale:
+        if p.is_file():
+            p.unlink()
     figures_written = []
     for name, paths in inputs:
         _say(f"cmax demo: {name}")
@@ -410,7 +468,9 @@ def run_demo(out: str | Path = "demo_out", *, quick: bool = False, mvsec: str | 
         inputs.append((ego.name, ego_paths))
     if real and mvsec is None:
         _real_recording(out, jobs, progress)
-    table = _tables(out, [name for name, _ in inputs])
+    note = ("Scored on every window (--all-windows), not only MVSEC's evaluated sections."
+            if mvsec is not None and all_windows else None)
+    table = _tables(out, [name for name, _ in inputs], note)
     seconds = time.perf_counter() - start
     _say("\n" + table)
     _say(f"cmax demo: tables -> {out / 'tables.md'}, {out / 'tables.tex'}")

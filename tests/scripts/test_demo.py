@@ -141,7 +141,33 @@ def test_demo_on_a_folder_laid_out_like_mvsec(checkpoint, tmp_path, capsys):
     assert "skipping outdoor_day1 (missing outdoor_day1_data.hdf5, outdoor_day1_gt.hdf5)" in said.out
     md = (out / "tables.md").read_text()
     assert "indoor_flying1" in md and METHOD_EGO in md and METHOD_NET in md
+    assert "Scored on every window (--all-windows), not only MVSEC's evaluated sections." in md
     assert not (out / "davis346_flow.h5").exists()  # the real recording belongs to the simulated default
+    assert sorted(p.name for p in (out / "figures").glob("*_comparison.png")) == [
+        "indoor_flying1_dt1_comparison.png", "indoor_flying1_dt4_comparison.png"]
+
+    # without --all-windows the 0.25 s sequence lies outside indoor_flying1's evaluated section: found before
+    # anything is solved, with the flag that helps, and the earlier run's outputs are left alone
+    stamp = (out / "tables.md").stat().st_mtime_ns
+    with pytest.raises(DemoError, match=r"indoor_flying1 \(.*section.*cmax demo --all-windows scores every window"):
+        run_demo(out, mvsec=root, checkpoint=checkpoint, progress=False, jobs=1)
+    assert (out / "tables.md").stat().st_mtime_ns == stamp
+    # a calibration folder without its camchain: the egomotion solver skipped, with a note
+    (root / "indoor_flying_calib" / "camchain-imucam-indoor_flying1.yaml").unlink()
+    capsys.readouterr()
+    rc = main(["demo", "--mvsec", str(root), "--out", str(out), "--checkpoint", str(checkpoint), "--jobs", "1",
+               "--all-windows", "--no-progress"])
+    said = capsys.readouterr()
+    assert rc == 0, said.err
+    assert "indoor_flying1: " in said.out and "expected one camchain*.yaml" in said.out
+    assert "the egomotion solver is skipped for it" in said.out
+    assert "replacing the evaluations, tables and comparison figures of an earlier run" in said.out
+    assert METHOD_EGO not in (out / "tables.md").read_text()
+    # an unreadable GT file: named before anything is solved
+    (root / "indoor_flying1_gt.hdf5").write_bytes(b"not hdf5")
+    with pytest.raises(DemoError, match=r"indoor_flying1 \(.*indoor_flying1_gt.hdf5"):
+        run_demo(tmp_path / "o5", mvsec=root, checkpoint=checkpoint, progress=False, all_windows=True)
+    assert not (tmp_path / "o5").exists()
 
 
 def test_demo_bad_input(checkpoint, tmp_path, capsys):
@@ -151,6 +177,10 @@ def test_demo_bad_input(checkpoint, tmp_path, capsys):
         run_demo(tmp_path / "o1", mvsec=empty, checkpoint=checkpoint, progress=False)
     with pytest.raises(DemoError, match="no such folder"):
         run_demo(tmp_path / "o2", mvsec=tmp_path / "nowhere", checkpoint=checkpoint, progress=False)
+    (tmp_path / "afile").write_text("x")
+    with pytest.raises(DemoError, match="afile: not a folder"):
+        run_demo(tmp_path / "o2", mvsec=tmp_path / "afile", checkpoint=checkpoint, progress=False)
+    assert not (tmp_path / "o1").exists() and not (tmp_path / "o2").exists()
     with pytest.raises(DemoError, match="does not exist"):
         run_demo(tmp_path / "o3", checkpoint=tmp_path / "missing.pt", progress=False)
     rc = main(["demo", "--checkpoint", str(tmp_path / "missing.pt"), "--out", str(tmp_path / "o4")])
