@@ -39,6 +39,7 @@ sizes; a right camera without a positive baseline.
 from __future__ import annotations
 
 import os
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
@@ -97,10 +98,11 @@ def check_stereo_file(left_path: str | os.PathLike, right_path: str | os.PathLik
     form a synchronised pair; returns ``(sensor size (H, W), left events, right events)``.
 
     Raises:
-        cmax.mvsec.MvsecFormatError: a camera absent or without events, different sensor sizes, event
-            streams whose first / last times differ by more than ``max_time_offset_s``, or a stretch of
-            time where the right camera has under a tenth of its share of events (:func:`_right_gap`: a
-            gap in its stream, which would leave the samples there without a right view).
+        cmax.mvsec.MvsecFormatError: a camera absent or without events, different sensor sizes, or event
+            streams whose first / last times differ by more than ``max_time_offset_s``.
+
+    Warns (UserWarning) of a stretch of time where the right camera has under a tenth of its share of
+    events (:func:`_right_gap`: a gap in its stream, which leaves the samples there without a right view).
     """
     left_path = Path(left_path)
     right_path = left_path if right_path is None else Path(right_path)
@@ -126,10 +128,12 @@ def check_stereo_file(left_path: str | os.PathLike, right_path: str | os.PathLik
         gap = _right_gap(left, right, max(l0, r0), min(l1, r1))
         if gap is not None:
             g0, g1, gl, gr = gap
-            raise MvsecFormatError(
+            # a warning, not an error: the rest of the file trains as it is
+            warnings.warn(
                 f"{right_path}: davis/right/events: {gr} events in [{g0:.6f}, {g1:.6f}] s, where {left_path}: "
                 f"davis/left/events has {gl} (under {GAP_RATIO:g} of the right camera's share over the "
-                "sequence): a gap in the right camera's stream")
+                "sequence): a gap in the right camera's stream; samples there have few or no right events",
+                stacklevel=2)
         return left.sensor_size, nl, nr
     finally:
         left.close()

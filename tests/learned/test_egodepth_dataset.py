@@ -121,9 +121,9 @@ def test_unsynchronised_or_truncated_right_events(seq, tmp_path):
         return e[(t < a) | (t > b)]
 
     holed = _copy_events(paths["data"], tmp_path / "holed_data.hdf5", right_fn=gap)
-    with pytest.raises(MvsecFormatError, match=r"holed_data.hdf5: davis/right/events: 0 events in "
-                                               r"\[[\d.]+, [\d.]+\] s, where .* has \d+ .*a gap in the right"):
-        _dataset(seq, files=holed)
+    with pytest.warns(UserWarning, match=r"holed_data.hdf5: davis/right/events: 0 events in "
+                                         r"\[[\d.]+, [\d.]+\] s, where .* has \d+ .*a gap in the right"):
+        assert len(_dataset(seq, files=holed)) > 0  # a warning: the file still trains
     # left and right from separate files: the right file named in the error
     right_file = _copy_events(paths["data"], tmp_path / "r_data.hdf5", right_fn=shifted)
     with pytest.raises(MvsecFormatError, match=r"r_data.hdf5: davis/right/events"):
