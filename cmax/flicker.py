@@ -142,9 +142,14 @@ class FlickerFiltered:
     min_events: int = 4
     min_coherence: float = 0.6
 
-    def __call__(self, events: Events, t0_s: float, t1_s: float, sensor_size=None):
+    @property
+    def takes_reference_time(self) -> bool:
+        """As the wrapped solver (``cmax.driver`` passes ``reference_t0_s`` then)."""
+        return bool(getattr(self.solver, "takes_reference_time", False))
+
+    def __call__(self, events: Events, t0_s: float, t1_s: float, sensor_size=None, **kwargs):
         kept, mask, _ = remove_flicker(events, self.frequency_hz, self.min_events, self.min_coherence)
-        result = self.solver(kept, t0_s, t1_s, sensor_size)
+        result = self.solver(kept, t0_s, t1_s, sensor_size, **kwargs)
         extras = getattr(result, "extras", None)
         if isinstance(extras, dict):
             extras["flicker_pixels"] = np.int64(mask.sum())

@@ -37,6 +37,7 @@ __all__ = [
     "MVSEC_OUTDOOR_DAY_LEFT",
     "RectificationMaps",
     "StereoCalibration",
+    "calibration_maps",
     "distort_equidistant",
     "find_camchain",
     "parse_simple_yaml",
@@ -363,6 +364,23 @@ class RectificationMaps:
     left_y: np.ndarray
     right_x: np.ndarray | None = None
     right_y: np.ndarray | None = None
+
+
+def calibration_maps(camchain, need_right: bool = True) -> RectificationMaps:
+    """The rectification maps beside a camchain YAML (its folder's one ``<scene>_left_x_map.txt`` and the
+    rest of that scene's maps). Raises :class:`CalibrationError` naming the folder when they are not
+    there (``need_right``: the right camera's maps too)."""
+    folder = Path(camchain).parent
+    found = sorted(folder.glob("*_left_x_map.txt"))
+    if len(found) != 1:
+        raise CalibrationError(f"{folder}: rectifying the events needs one <scene>_left_x_map.txt in the "
+                               f"calibration folder, found {len(found)}")
+    scene = found[0].name[: -len("_left_x_map.txt")]
+    maps = read_rectification_maps(folder, scene)
+    if need_right and maps.right_x is None:
+        raise CalibrationError(f"{folder}: {scene}_right_x_map.txt: missing (the right camera's events are "
+                               "rectified too)")
+    return maps
 
 
 def _map_path(folder, scene: str, side: str, axis: str) -> Path:

@@ -275,17 +275,9 @@ def load_stereo_cameras(calib: str | os.PathLike) -> tuple[PinholeCamera, Pinhol
 
 
 def _rectifiers(camchain: Path) -> dict:
-    from eval.calibration import CalibrationError, read_rectification_maps, rectify_events
+    from eval.calibration import calibration_maps, rectify_events
 
-    folder = camchain.parent
-    found = sorted(folder.glob("*_left_x_map.txt"))
-    if len(found) != 1:
-        raise CalibrationError(f"{folder}: rectify = true needs one <scene>_left_x_map.txt in the calibration "
-                               f"folder, found {len(found)}")
-    scene = found[0].name[: -len("_left_x_map.txt")]
-    maps = read_rectification_maps(folder, scene)
-    if maps.right_x is None:
-        raise CalibrationError(f"{folder}: {scene}_right_x_map.txt: missing (rectify = true needs both cameras' maps)")
+    maps = calibration_maps(camchain, need_right=True)
     return {"left": partial(rectify_events, map_x=maps.left_x, map_y=maps.left_y),
             "right": partial(rectify_events, map_x=maps.right_x, map_y=maps.right_y)}
 

@@ -15,6 +15,8 @@ entry. Errors from bad input print one line ``cmax: error: ...`` and exit with s
 ``linear_velocity`` and ``relative_inverse_depth`` (monocular, |v| = 1) or metric ``inverse_depth``
 (stereo, from the right camera of the same MVSEC file), which ``cmax evaluate`` scores;
 ``--flicker-filter [--flicker-hz HZ]`` drops flickering pixels' events first (:mod:`cmax.flicker`);
+``--rectify`` solves on events rectified with the calibration folder's maps, the dense outputs on the
+raw grid (:mod:`cmax.rectified`);
 ``--rigid-init flow|sweep`` picks the start of the 6-DoF solve (:class:`cmax.egomotion.EgomotionConfig`);
 ``--stereo-depth matching|scale`` how stereo-egomotion makes depth and speed metric (:mod:`cmax.stereo`);
 ``--stereo-right-weight W`` the right window's weight in its motion refinement (default 1; 0: left only);
@@ -116,6 +118,10 @@ def _add_solve(p: argparse.ArgumentParser) -> None:
                    help="drop events of pixels firing periodically (flickering lights) before solving")
     p.add_argument("--flicker-hz", type=float, default=None, metavar="HZ",
                    help="the flicker frequency for --flicker-filter (default: detected per window)")
+    p.add_argument("--rectify", action="store_true",
+                   help="egomotion methods: rectify the events with the calibration folder's maps "
+                        "(<scene>_{left,right}_{x,y}_map.txt) before solving, the dense outputs returned on the "
+                        "raw pixel grid (real cameras with lens distortion; the simulator's maps are the identity)")
     p.add_argument("--rigid-init", choices=RIGID_INITS, default=None,
                    help="start of the 6-DoF solve (egomotion methods): flow (default: a rigid fit to the "
                         "window's patch flow) or sweep (the rotation solve, then a plane sweep)")
@@ -195,8 +201,9 @@ def _egomotion_solver(args, source):
     from cmax.camera import CameraError
     from cmax.egomotion import EgomotionConfig, EgomotionSolver, RotationSolver
     from cmax.flicker import FlickerFiltered
+    from cmax.rectified import RectifiedEventSource, RectifiedSolver
     from cmax.stereo import StereoEgomotionSolver
-    from eval.calibration import CalibrationError, read_camchain, read_camera
+    from eval.calibration import CalibrationError, calibration_maps, read_camchain, read_camera, rectify_events
 
     if args.calib is None:
         raise CliError(f"--method {args.method} needs --calib (the rectified camera calibration)")
@@ -226,6 +233,9 @@ def _egomotion_solver(args, source):
             right_cam = _pinhole(stereo.right, "cam1")
             right = MvsecData(source.path, "right", tuple(source.sensor_size))
             _check_right_events(right)
+            if args.rectify:
+                maps = calibration_maps(path, need_right=True)
+                right = RectifiedEventSource(right, partial(rectify_events, map_x=maps.right_x, map_y=maps.right_y))
             extra = {} if args.stereo_right_weight is None else {"refine_right_weight": args.stereo_right_weight}
             if args.no_static_depth:
                 extra["static_depth"] = False
@@ -236,9 +246,17 @@ def _egomotion_solver(args, source):
             attrs["linear_velocity_unit"] = "m/s"
             attrs["inverse_depth_unit"] = "1/m"
             attrs["baseline_m"] = right_cam.baseline_m
+        if args.rectify:
+            maps = calibration_maps(path, need_right=camera_name == "right")
+            mx, my = (maps.right_x, maps.right_y) if camera_name == "right" else (maps.left_x, maps.left_y)
+            if mx.shape != tuple(source.sensor_size):
+                raise CalibrationError(f"{path.parent}: the rectification maps are {mx.shape[0]}x{mx.shape[1]} "
+                                       f"(H x W), the events {source.sensor_size[0]}x{source.sensor_size[1]}")
+            solver = RectifiedSolver(solver, partial(rectify_events, map_x=mx, map_y=my), mx, my)
+            attrs["rectified_events"] = True
     except (CameraError, CalibrationError) as exc:
         raise CliError(_calib_error(path, exc)) from exc
-    if args.flicker_filter:
+    if args.flicker_filter:  # on the raw events: flicker is a property of raw pixels
         solver = FlickerFiltered(solver, args.flicker_hz)
     return solver, attrs
 
@@ -312,6 +330,8 @@ def _check_solve_args(args) -> None:
         raise CliError(f"--flicker-hz must be a positive frequency, got {args.flicker_hz}")
     if args.flicker_hz is not None and not args.flicker_filter:
         raise CliError("--flicker-hz needs --flicker-filter")
+    if args.rectify and args.method == "patch":
+        raise CliError("--rectify applies to the egomotion methods (--method rotation|egomotion|stereo-egomotion)")
 
 
 def _open_input(args):

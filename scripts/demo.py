@@ -199,7 +199,7 @@ def _mvsec_inputs(root: Path, all_windows: bool = False) -> list[tuple[str, dict
     """The MVSEC sequences present under ``root`` with their files; DemoError naming what is missing
     when none is complete, a note for each incomplete one. Each sequence's data, GT, evaluated section
     and calibration are checked here, before anything is solved."""
-    from eval.calibration import CalibrationError, find_camchain
+    from eval.calibration import CalibrationError, calibration_maps, find_camchain
 
     if not root.is_dir():
         raise DemoError(f"--mvsec {root}: " + ("not a folder" if root.exists() else "no such folder"))
@@ -222,10 +222,18 @@ def _mvsec_inputs(root: Path, all_windows: bool = False) -> list[tuple[str, dict
                  "camchain-*.yaml); the egomotion solver is skipped for it")
         else:
             try:
-                find_camchain(paths["calib"])
+                camchain = find_camchain(paths["calib"])
             except CalibrationError as exc:
                 _say(f"cmax demo: note: {name}: {exc}; the egomotion solver is skipped for it")
                 paths["calib"] = None
+            else:
+                # a real camera's lens: the egomotion solvers run on events rectified with the folder's maps
+                try:
+                    calibration_maps(camchain, need_right=True)
+                    paths["rectify"] = True
+                except CalibrationError as exc:
+                    _say(f"cmax demo: note: {name}: {exc}; the egomotion solvers model its raw pixels with the "
+                         "rectified camera (no --rectify)")
         found.append((name, paths))
     if missing and found:
         _say("cmax demo: note: skipping " + "; ".join(missing))
@@ -296,13 +304,14 @@ def _run_sequence(name: str, paths: dict, out: Path, checkpoint: Path, jobs: int
         results[(METHOD_ZERO, dt)] = _zero_result(pred, runs / f"zero_dt{dt}.h5")
     if paths.get("calib") is not None:
         pred = runs / "egomotion_dt4.h5"
+        rect = ["--rectify"] if paths.get("rectify") else []
         _cmax(["solve", data, "--dt", "4", "--method", "egomotion", "--calib", str(paths["calib"]), "--jobs",
-               str(jobs), "--out", str(pred), "--overwrite", *quiet], f"the egomotion solver on {name}")
+               str(jobs), "--out", str(pred), "--overwrite", *rect, *quiet], f"the egomotion solver on {name}")
         results[(METHOD_EGO, 4)] = pred
         if _has_right_events(paths["data"]):
             pred = runs / "stereo_dt4.h5"
             _cmax(["solve", data, "--dt", "4", "--method", "stereo-egomotion", "--calib", str(paths["calib"]),
-                   "--jobs", str(jobs), "--out", str(pred), "--overwrite", *quiet],
+                   "--jobs", str(jobs), "--out", str(pred), "--overwrite", *rect, *quiet],
                   f"the stereo egomotion solver on {name}")
             results[(METHOD_STEREO, 4)] = pred
         else:

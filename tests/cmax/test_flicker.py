@@ -78,3 +78,23 @@ def test_filtered_solver_sees_no_lamp_events_and_bad_input():
         flicker_coherence(ev, 0.0)
     with pytest.raises(ValueError, match="sensor size"):
         flicker_coherence(from_arrays([1], [1], [0.0], [1], None, time_unit="s"), 50.0)
+
+
+def test_the_wrapper_passes_the_reference_time_through():
+    """With --min-window-events the driver gives a solver with ``takes_reference_time`` (the stereo
+    solver) the window's own start: the flicker wrapper must say so and pass it on."""
+    seen = {}
+
+    class Stub:
+        takes_reference_time = True
+
+        def __call__(self, events, t0_s, t1_s, sensor_size=None, reference_t0_s=None):
+            seen["reference_t0_s"] = reference_t0_s
+            return None
+
+    win = make_window("translation", (40, 60), max_events=2000, seed=0)
+    wrapped = FlickerFiltered(Stub(), 120.0)
+    assert wrapped.takes_reference_time
+    wrapped(win.events, win.t0_s, win.t1_s, (40, 60), reference_t0_s=1.25)
+    assert seen["reference_t0_s"] == 1.25
+    assert not FlickerFiltered(lambda *a: None).takes_reference_time

@@ -267,3 +267,62 @@ def test_calibration_errors_name_the_camera(sim, tmp_path, capsys):
     rc, _, err = cli(capsys, "solve", sim["data"], "--out", tmp_path / "b.h5", "--method", "stereo-egomotion",
                      "--calib", flat, "--no-progress")
     assert rc == 2 and "the right camera (cam1) needs a positive baseline" in err and "got 0 m" in err
+
+
+def test_rectify_undoes_the_maps_and_returns_raw_grid_outputs(sim, tmp_path, capsys):
+    """A file whose raw events are the simulator's mirrored left-right, with maps that mirror them back:
+    --rectify reproduces the solve of the original file, its dense outputs mirrored onto the raw grid (the
+    flow's x component through the maps' Jacobian, -1)."""
+    import shutil
+
+    from eval.calibration import write_rectification_maps
+
+    res0 = {}
+    for method in ("rotation", "stereo-egomotion"):
+        out = tmp_path / f"{method}_orig.h5"
+        assert cli(capsys, "solve", sim["data"], "--out", out, "--method", method, "--calib", sim["calib_dir"],
+                   "--no-progress", "--frame-step", 3)[0] == 0
+        res0[method] = read_result(out)
+    w = res0["rotation"].sensor_size[1]
+
+    def mirror(f):
+        for side in ("left", "right"):
+            ev = f[f"davis/{side}/events"]
+            ev[:, 0] = (w - 1) - ev[:, 0]
+
+    data = _copy_with(sim["data"], tmp_path / "mirrored_data.hdf5", mirror)
+    calib = tmp_path / "mirrored_calib"
+    shutil.copytree(sim["calib_dir"], calib)
+    for f in calib.glob("*_map.txt"):
+        f.unlink()
+    h = res0["rotation"].sensor_size[0]
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    write_rectification_maps(calib, "mirrored", (w - 1) - xx, yy, (w - 1) - xx, yy)
+    for method, r0 in res0.items():
+        out = tmp_path / f"{method}_rect.h5"
+        rc, _, err = cli(capsys, "solve", data, "--out", out, "--method", method, "--calib", calib, "--no-progress",
+                         "--frame-step", 3, "--rectify")
+        assert rc == 0, err
+        r1 = read_result(out)
+        assert r1.attrs["rectified_events"] and r1.status == r0.status and "ok" in r0.status
+        np.testing.assert_array_equal(r1.extras["angular_velocity_rad_per_s"], r0.extras["angular_velocity_rad_per_s"])
+        np.testing.assert_array_equal(r1.flow_px_per_s[:, 0], -r0.flow_px_per_s[:, 0, :, ::-1])
+        np.testing.assert_array_equal(r1.flow_px_per_s[:, 1], r0.flow_px_per_s[:, 1, :, ::-1])
+        if method == "stereo-egomotion":
+            np.testing.assert_array_equal(r1.extras["inverse_depth"], r0.extras["inverse_depth"][..., ::-1])
+            np.testing.assert_array_equal(r1.extras["linear_velocity"], r0.extras["linear_velocity"])
+    # without --rectify the mirrored file is another motion
+    plain = tmp_path / "plain.h5"
+    assert cli(capsys, "solve", data, "--out", plain, "--method", "rotation", "--calib", calib, "--no-progress",
+               "--frame-step", 3)[0] == 0
+    assert not np.array_equal(read_result(plain, load_flow=False).extras["angular_velocity_rad_per_s"],
+                              res0["rotation"].extras["angular_velocity_rad_per_s"])
+    # bad uses: the patch solver, a folder without maps
+    rc, _, err = cli(capsys, "solve", data, "--out", tmp_path / "p.h5", "--rectify", "--no-progress")
+    assert rc == 2 and "--rectify applies to the egomotion methods" in err
+    nomaps = tmp_path / "nomaps"
+    nomaps.mkdir()
+    shutil.copy(next(calib.glob("camchain*.yaml")), nomaps)
+    rc, _, err = cli(capsys, "solve", data, "--out", tmp_path / "q.h5", "--method", "rotation", "--calib", nomaps,
+                     "--rectify", "--no-progress")
+    assert rc == 2 and "needs one <scene>_left_x_map.txt" in err

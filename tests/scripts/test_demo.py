@@ -142,6 +142,10 @@ def test_demo_on_a_folder_laid_out_like_mvsec(checkpoint, tmp_path, capsys):
     md = (out / "tables.md").read_text()
     assert "indoor_flying1" in md and METHOD_EGO in md and METHOD_NET in md
     assert "Scored on every window (--all-windows), not only MVSEC's evaluated sections." in md
+    from cmax.result_file import read_result
+
+    # the calibration folder has rectification maps: the egomotion solvers ran on rectified events
+    assert read_result(out / "runs" / "indoor_flying1" / "egomotion_dt4.h5", load_flow=False).attrs["rectified_events"]
     assert not (out / "davis346_flow.h5").exists()  # the real recording belongs to the simulated default
     assert sorted(p.name for p in (out / "figures").glob("*_comparison.png")) == [
         "indoor_flying1_dt1_comparison.png", "indoor_flying1_dt4_comparison.png"]

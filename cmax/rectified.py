@@ -1,0 +1,122 @@
+"""Egomotion on rectified events, with the dense outputs on the raw pixel grid.
+
+The egomotion solvers model event pixels with a rectified pinhole camera (:class:`cmax.camera.PinholeCamera`
+from the calibration's ``projection_matrix``). A real camera's events sit on the raw, distorted grid
+(MVSEC's fisheye lenses: the rectification moves a pixel by about 6 px at the centre and tens of pixels
+near the corners). :class:`RectifiedSolver` rectifies a window's events before the solver sees them,
+and maps the solver's dense outputs back to the raw grid, where the events, MVSEC's GT flow and
+``depth_image_raw`` are:
+
+* a raw pixel ``p`` looks up its rectified position ``q = (map_x[p], map_y[p])`` (the forward maps of
+  the calibration folder, ``eval.calibration.read_rectification_maps``);
+* the inverse depth (and any other (H, W) output) at ``p`` is the rectified field's, bilinear at ``q``;
+* the flow at ``p`` is the rectified flow at ``q`` through the inverse of the maps' Jacobian
+  ``J = dq / dp`` (central differences): a velocity ``dq/dt`` on the rectified grid is
+  ``dp/dt = J^-1 dq/dt`` on the raw one.
+
+Velocities (``w``, ``v``) are the camera's and need no change. For the stereo solver the right camera's
+events are rectified too: :class:`RectifiedEventSource` wraps its event source.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .events import Events
+
+__all__ = ["RectifiedEventSource", "RectifiedSolver", "sample_bilinear"]
+
+
+def sample_bilinear(image: np.ndarray, qx: np.ndarray, qy: np.ndarray) -> np.ndarray:
+    """``image`` (..., H, W) sampled bilinearly at the points ``(qx, qy)`` (same shape as each other; clamped
+    to the image)."""
+    h, w = image.shape[-2:]
+    x = np.clip(qx, 0.0, w - 1.0)
+    y = np.clip(qy, 0.0, h - 1.0)
+    x0 = np.minimum(np.floor(x).astype(np.int64), w - 1)
+    y0 = np.minimum(np.floor(y).astype(np.int64), h - 1)
+    x1 = np.minimum(x0 + 1, w - 1)
+    y1 = np.minimum(y0 + 1, h - 1)
+    fx = x - x0
+    fy = y - y0
+    return (image[..., y0, x0] * (1 - fx) * (1 - fy) + image[..., y0, x1] * fx * (1 - fy)
+            + image[..., y1, x0] * (1 - fx) * fy + image[..., y1, x1] * fx * fy)
+
+
+@dataclass(frozen=True, eq=False)
+class RectifiedEventSource:
+    """An event source (``events_between_times``) whose events come out rectified by ``rectify``."""
+
+    source: object
+    rectify: Callable[[Events], Events]
+
+    def events_between_times(self, t0_s: float, t1_s: float) -> Events:
+        return self.rectify(self.source.events_between_times(t0_s, t1_s))
+
+
+@dataclass(frozen=True, eq=False)
+class RectifiedSolver:
+    """``solver`` (``solve(events, t0_s, t1_s, sensor_size, ...)``, an egomotion result) run on the window's
+    events rectified by ``rectify`` (raw events -> rectified events), its dense flow and (H, W) outputs
+    returned on the raw grid (module docstring). ``map_x``, ``map_y``: (H, W) rectified coordinates of each
+    raw pixel (the forward maps ``rectify`` applies)."""
+
+    solver: object
+    rectify: Callable[[Events], Events]
+    map_x: np.ndarray
+    map_y: np.ndarray
+    _jinv: tuple = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        mx = np.asarray(self.map_x, dtype=np.float64)
+        my = np.asarray(self.map_y, dtype=np.float64)
+        if mx.ndim != 2 or mx.shape != my.shape:
+            raise ValueError(f"map_x and map_y must both be (H, W), got {mx.shape} and {my.shape}")
+        a, b = np.gradient(mx, axis=1), np.gradient(mx, axis=0)  # dqx/dx, dqx/dy
+        c, d = np.gradient(my, axis=1), np.gradient(my, axis=0)  # dqy/dx, dqy/dy
+        det = a * d - b * c
+        ok = np.isfinite(mx) & np.isfinite(my) & np.isfinite(det) & (np.abs(det) > 1e-9)
+        inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+        object.__setattr__(self, "map_x", mx)
+        object.__setattr__(self, "map_y", my)
+        # J^-1 = [[d, -b], [-c, a]] / det; zero where the map has no finite, invertible entry
+        object.__setattr__(self, "_jinv", (d * inv, -b * inv, -c * inv, a * inv, ok))
+
+    @property
+    def takes_reference_time(self) -> bool:
+        """As the wrapped solver (``cmax.driver`` passes ``reference_t0_s`` then)."""
+        return bool(getattr(self.solver, "takes_reference_time", False))
+
+    def __call__(self, events: Events, t0_s: float, t1_s: float, sensor_size=None, **kwargs):
+        return self.to_raw(self.solver(self.rectify(events), t0_s, t1_s, sensor_size, **kwargs))
+
+    def to_raw(self, result):
+        """``result`` (a dataclass with ``flow_px_per_s`` (2, H, W), optionally ``inverse_depth`` (H, W) and
+        ``extras``) with its dense arrays moved from the rectified grid to the raw one."""
+        flow = np.asarray(result.flow_px_per_s)
+        h, w = self.map_x.shape
+        if flow.shape != (2, h, w):
+            raise ValueError(f"the result's flow is {flow.shape}, the maps are {(h, w)}")
+        qx = np.where(np.isfinite(self.map_x), self.map_x, 0.0)
+        qy = np.where(np.isfinite(self.map_y), self.map_y, 0.0)
+        j00, j01, j10, j11, ok = self._jinv
+        changes = {}
+        if np.any(flow):
+            fq = sample_bilinear(flow.astype(np.float64), qx, qy)
+            raw = np.stack([j00 * fq[0] + j01 * fq[1], j10 * fq[0] + j11 * fq[1]])
+            changes["flow_px_per_s"] = np.where(ok, raw, 0.0).astype(flow.dtype)
+        depth = getattr(result, "inverse_depth", None)
+        if depth is not None and np.shape(depth) == (h, w):
+            d = np.asarray(depth)
+            changes["inverse_depth"] = sample_bilinear(d.astype(np.float64), qx, qy).astype(d.dtype)
+        extras = getattr(result, "extras", None)
+        if isinstance(extras, dict):
+            moved = {k: sample_bilinear(np.asarray(v, np.float64), qx, qy).astype(np.asarray(v).dtype)
+                     for k, v in extras.items() if np.shape(v) == (h, w)}
+            if moved:
+                changes["extras"] = {**extras, **moved}
+        return dataclasses.replace(result, **changes) if changes else result
