@@ -28,7 +28,7 @@ import numpy as np
 
 from .events import Events
 
-__all__ = ["RectifiedEventSource", "RectifiedSolver", "sample_bilinear"]
+__all__ = ["RawGrid", "RectifiedEventSource", "RectifiedSolver", "sample_bilinear"]
 
 
 def sample_bilinear(image: np.ndarray, qx: np.ndarray, qy: np.ndarray) -> np.ndarray:
@@ -59,14 +59,10 @@ class RectifiedEventSource:
 
 
 @dataclass(frozen=True, eq=False)
-class RectifiedSolver:
-    """``solver`` (``solve(events, t0_s, t1_s, sensor_size, ...)``, an egomotion result) run on the window's
-    events rectified by ``rectify`` (raw events -> rectified events), its dense flow and (H, W) outputs
-    returned on the raw grid (module docstring). ``map_x``, ``map_y``: (H, W) rectified coordinates of each
-    raw pixel (the forward maps ``rectify`` applies)."""
+class RawGrid:
+    """Moves dense fields from the rectified grid to the raw one (module docstring). ``map_x``, ``map_y``:
+    (H, W) rectified coordinates of each raw pixel (the forward rectification maps)."""
 
-    solver: object
-    rectify: Callable[[Events], Events]
     map_x: np.ndarray
     map_y: np.ndarray
     _jinv: tuple = field(init=False, repr=False)
@@ -81,10 +77,47 @@ class RectifiedSolver:
         det = a * d - b * c
         ok = np.isfinite(mx) & np.isfinite(my) & np.isfinite(det) & (np.abs(det) > 1e-9)
         inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
-        object.__setattr__(self, "map_x", mx)
-        object.__setattr__(self, "map_y", my)
+        object.__setattr__(self, "map_x", np.where(np.isfinite(mx), mx, 0.0))
+        object.__setattr__(self, "map_y", np.where(np.isfinite(my), my, 0.0))
         # J^-1 = [[d, -b], [-c, a]] / det; zero where the map has no finite, invertible entry
         object.__setattr__(self, "_jinv", (d * inv, -b * inv, -c * inv, a * inv, ok))
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return tuple(self.map_x.shape)
+
+    def field(self, image: np.ndarray) -> np.ndarray:
+        """A scalar field (..., H, W) of the rectified grid, on the raw grid (bilinear; its dtype kept)."""
+        a = np.asarray(image)
+        return sample_bilinear(a.astype(np.float64), self.map_x, self.map_y).astype(a.dtype)
+
+    def flow(self, flow: np.ndarray) -> np.ndarray:
+        """A flow (2, H, W) of the rectified grid (any unit of px per time), on the raw grid: ``J^-1`` times
+        the rectified flow at each raw pixel's rectified point; zero where the maps are not invertible."""
+        f = np.asarray(flow)
+        if f.shape != (2, *self.shape):
+            raise ValueError(f"the flow is {f.shape}, the maps are {self.shape}")
+        j00, j01, j10, j11, ok = self._jinv
+        fq = sample_bilinear(f.astype(np.float64), self.map_x, self.map_y)
+        raw = np.stack([j00 * fq[0] + j01 * fq[1], j10 * fq[0] + j11 * fq[1]])
+        return np.where(ok, raw, 0.0).astype(f.dtype)
+
+
+@dataclass(frozen=True, eq=False)
+class RectifiedSolver:
+    """``solver`` (``solve(events, t0_s, t1_s, sensor_size, ...)``, an egomotion result) run on the window's
+    events rectified by ``rectify`` (raw events -> rectified events), its dense flow and (H, W) outputs
+    returned on the raw grid (module docstring). ``map_x``, ``map_y``: (H, W) rectified coordinates of each
+    raw pixel (the forward maps ``rectify`` applies)."""
+
+    solver: object
+    rectify: Callable[[Events], Events]
+    map_x: np.ndarray
+    map_y: np.ndarray
+    _grid: RawGrid = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "_grid", RawGrid(self.map_x, self.map_y))
 
     @property
     def takes_reference_time(self) -> bool:
@@ -97,26 +130,19 @@ class RectifiedSolver:
     def to_raw(self, result):
         """``result`` (a dataclass with ``flow_px_per_s`` (2, H, W), optionally ``inverse_depth`` (H, W) and
         ``extras``) with its dense arrays moved from the rectified grid to the raw one."""
+        grid = self._grid
         flow = np.asarray(result.flow_px_per_s)
-        h, w = self.map_x.shape
-        if flow.shape != (2, h, w):
-            raise ValueError(f"the result's flow is {flow.shape}, the maps are {(h, w)}")
-        qx = np.where(np.isfinite(self.map_x), self.map_x, 0.0)
-        qy = np.where(np.isfinite(self.map_y), self.map_y, 0.0)
-        j00, j01, j10, j11, ok = self._jinv
+        if flow.shape != (2, *grid.shape):
+            raise ValueError(f"the result's flow is {flow.shape}, the maps are {grid.shape}")
         changes = {}
         if np.any(flow):
-            fq = sample_bilinear(flow.astype(np.float64), qx, qy)
-            raw = np.stack([j00 * fq[0] + j01 * fq[1], j10 * fq[0] + j11 * fq[1]])
-            changes["flow_px_per_s"] = np.where(ok, raw, 0.0).astype(flow.dtype)
+            changes["flow_px_per_s"] = grid.flow(flow)
         depth = getattr(result, "inverse_depth", None)
-        if depth is not None and np.shape(depth) == (h, w):
-            d = np.asarray(depth)
-            changes["inverse_depth"] = sample_bilinear(d.astype(np.float64), qx, qy).astype(d.dtype)
+        if depth is not None and np.shape(depth) == grid.shape:
+            changes["inverse_depth"] = grid.field(depth)
         extras = getattr(result, "extras", None)
         if isinstance(extras, dict):
-            moved = {k: sample_bilinear(np.asarray(v, np.float64), qx, qy).astype(np.asarray(v).dtype)
-                     for k, v in extras.items() if np.shape(v) == (h, w)}
+            moved = {k: grid.field(v) for k, v in extras.items() if np.shape(v) == grid.shape}
             if moved:
                 changes["extras"] = {**extras, **moved}
         return dataclasses.replace(result, **changes) if changes else result

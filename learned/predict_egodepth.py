@@ -60,6 +60,31 @@ def _checkpoint_cameras(ckpt: dict, calib) -> tuple[PinholeCamera, float, str]:
     return left, float(c["right"]["baseline_m"]), str(c.get("calib", "checkpoint"))
 
 
+def _rectification(ckpt: dict, calib, calib_source: str, rectify: bool | None, size: tuple[int, int]):
+    """``(RawGrid, raw -> rectified events)`` when the events are to be rectified (``rectify``, or the
+    checkpoint's training setting when None), else ``(None, None)``."""
+    from functools import partial
+
+    from cmax.rectified import RawGrid
+    from eval.calibration import CalibrationError, calibration_maps, find_camchain, rectify_events
+
+    if rectify is None:
+        rectify = bool(ckpt["config"].get("rectify", False))
+    if not rectify:
+        return None, None
+    source = calib if calib is not None else ckpt["cameras"].get("calib")
+    try:
+        if source is None:
+            raise CalibrationError("the checkpoint names no calibration")
+        maps = calibration_maps(find_camchain(source), need_right=False)
+    except CalibrationError as exc:
+        raise ValueError(f"rectifying the events (the checkpoint was trained with rectify = true) needs the "
+                         f"calibration folder's maps: {exc}; pass --calib with the folder") from exc
+    if maps.left_x.shape != tuple(size):
+        raise ValueError(f"{calib_source}: the rectification maps are {maps.left_x.shape}, the events {size}")
+    return RawGrid(maps.left_x, maps.left_y), partial(rectify_events, map_x=maps.left_x, map_y=maps.left_y)
+
+
 def _volume(ev, x0: int, y0: int, h: int, w: int, in_h: int, in_w: int, bins: int, t0: float, t1: float):
     xs = ev.x.astype(np.float32) - np.float32(x0)
     ys = ev.y.astype(np.float32) - np.float32(y0)
@@ -70,7 +95,8 @@ def _volume(ev, x0: int, y0: int, h: int, w: int, in_h: int, in_w: int, bins: in
 
 def predict_egodepth(checkpoint: str | os.PathLike, data_file: str | os.PathLike, dt: int, out: str | os.PathLike, *,
                      num_events: int | None = None, region: str = "crop", calib: str | os.PathLike | None = None,
-                     frame_step: int = 1, device: str = "cpu", progress: bool = True) -> Path:
+                     frame_step: int = 1, device: str = "cpu", progress: bool = True,
+                     rectify: bool | None = None) -> Path:
     """Predict egomotion, depth and flow on every frame window of ``data_file`` (left camera) and write
     the result file ``out`` (see the module docstring).
 
@@ -84,7 +110,13 @@ def predict_egodepth(checkpoint: str | os.PathLike, data_file: str | os.PathLike
 
     Raises:
         learned.train.CheckpointError: not an egodepth checkpoint (a flow checkpoint is named as such).
-        ValueError: bad arguments; a calibration of another sensor size; a crop larger than the sensor.
+        ValueError: bad arguments; a calibration of another sensor size; a crop larger than the sensor;
+            ``rectify`` without the calibration folder's maps.
+
+    ``rectify`` (None: as the checkpoint was trained, its config's ``rectify``): the events are rectified
+    with the calibration folder's maps (``calib``, else the checkpoint's training calibration) before the
+    network sees them, as in training, and the dense flow and depth are returned on the raw pixel grid
+    (:class:`cmax.rectified.RawGrid`: the flow through the maps' Jacobian, the disparity resampled).
     """
     dt, out, data_file = check_predict_args(region, dt, out, data_file)
     ckpt = load_egodepth_checkpoint(checkpoint)
@@ -107,6 +139,7 @@ def predict_egodepth(checkpoint: str | os.PathLike, data_file: str | os.PathLike
         if region == "crop" and (ch > big_h or cw > big_w):
             raise ValueError(f"the checkpoint's crop {ch} x {cw} (H x W) is larger than the sensor of {data_file}, "
                              f"{big_h} x {big_w}; use region='full' (--full-sensor)")
+        grid, rectify_fn = _rectification(ckpt, calib, calib_source, rectify, (big_h, big_w))
         y0, x0 = (big_h - ch) // 2, (big_w - cw) // 2
         pad_h, pad_w = -(-big_h // 16) * 16, -(-big_w // 16) * 16
         intr = torch.tensor([cam.fx, cam.fy, cam.cx, cam.cy], dtype=torch.float64)
@@ -118,7 +151,8 @@ def predict_egodepth(checkpoint: str | os.PathLike, data_file: str | os.PathLike
                  "pose_region": [x0, y0, cw, ch] if region == "crop" else [0, 0, big_w, big_h],
                  "network_input_size": [pad_h, pad_w], "calibration": calib_source, "baseline_m": baseline,
                  "focal_px": cam.fx, "linear_velocity_unit": "m/s", "depth_unit": "m",
-                 "unit_conversion": "px/s = (u, v) * (B - 1) / (t_N - t_0), (u, v) in px per bin"}
+                 "unit_conversion": "px/s = (u, v) * (B - 1) / (t_N - t_0), (u, v) in px per bin",
+                 "rectified_events": grid is not None}
         specs = {"angular_velocity_rad_per_s": ((3,), np.float64), "linear_velocity": ((3,), np.float64),
                  "depth_m": ((big_h, big_w), np.float32), "pose_euler_rad": ((3,), np.float64),
                  "pose_translation_m": ((3,), np.float64), "input_t0_s": ((), np.float64),
@@ -134,6 +168,10 @@ def predict_egodepth(checkpoint: str | os.PathLike, data_file: str | os.PathLike
                           "depth_m": np.full((big_h, big_w), np.nan, np.float32), "pose_euler_rad": nan3,
                           "pose_translation_m": nan3, "input_t0_s": np.nan, "input_t1_s": np.nan,
                           "input_num_events": i1 - i0}
+                if ev is not None and grid is not None:
+                    ev = rectify_fn(ev)  # as in training; the outputs go back to the raw grid below
+                    if len(ev) < 2:
+                        ev, status = None, "too_few_events"
                 if ev is not None:
                     tn0, tn1 = float(ev.t[0]), float(ev.t[-1])
                     extras["input_t0_s"], extras["input_t1_s"] = tn0, tn1
@@ -150,6 +188,9 @@ def predict_egodepth(checkpoint: str | os.PathLike, data_file: str | os.PathLike
                             pose = pose.double().cpu()
                             uv = flow_from_disparity_pose(disp, pose, intr, baseline, bins)[0].numpy()
                         flow = (uv * (bins - 1) / (tn1 - tn0)).astype(np.float32)
+                        if grid is not None:
+                            flow = grid.flow(flow)
+                            disp = torch.from_numpy(grid.field(disp.numpy()))
                         r_rel, t_rel = pose_to_relative_motion(pose)
                         span = tn1 - tn0
                         extras["angular_velocity_rad_per_s"] = rotation_matrix_to_rotvec(r_rel)[0] / span

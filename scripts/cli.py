@@ -705,6 +705,12 @@ def _add_predict(p: argparse.ArgumentParser) -> None:
                         "left camera; --full-sensor: the pose from the whole sensor instead of the central crop)")
     p.add_argument("--calib", default=None, metavar="DIR_or_YAML",
                    help="--model egodepth: stereo calibration for depth (default: the checkpoint's training cameras)")
+    rect = p.add_mutually_exclusive_group()
+    rect.add_argument("--rectify", action="store_true", default=None,
+                      help="--model egodepth: rectify the events with the calibration folder's maps first, the "
+                           "outputs on the raw grid (default: as the checkpoint was trained, its rectify setting)")
+    rect.add_argument("--no-rectify", action="store_false", dest="rectify",
+                      help="--model egodepth: do not rectify the events, whatever the checkpoint was trained with")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -716,6 +722,8 @@ def _run_predict(args) -> int:
         raise CliError(f"--num-events must be >= 2, got {args.num_events}")
     if args.model == "flow" and args.calib is not None:
         raise CliError("--calib applies to --model egodepth")
+    if args.model == "flow" and args.rectify is not None:
+        raise CliError(("--rectify" if args.rectify else "--no-rectify") + " applies to --model egodepth")
     if args.model == "egodepth" and args.camera != "left":
         raise CliError("--model egodepth predicts for the left camera (the stereo reference)")
     try:
@@ -724,6 +732,7 @@ def _run_predict(args) -> int:
 
             path = predict_egodepth(args.checkpoint, args.data, args.dt, args.out, num_events=args.num_events,
                                     region="full" if args.full_sensor else "crop", calib=args.calib,
+                                    rectify=args.rectify,
                                     progress=not args.no_progress)
         else:
             path = predict(args.checkpoint, args.data, args.dt, args.out, num_events=args.num_events,

@@ -93,6 +93,16 @@ def test_cli_train_and_predict_egodepth(trained, tmp_path, capsys):
     assert main(["predict", "--checkpoint", str(ckpt), "--data", str(seq["data"]), "--dt", "1", "--out",
                  str(tmp_path / "flow.h5"), "--no-progress"]) == 2
     assert "use --model egodepth" in capsys.readouterr().err
+    assert main(["predict", "--checkpoint", str(ckpt), "--data", str(seq["data"]), "--dt", "1", "--out",
+                 str(tmp_path / "flow.h5"), "--no-progress", "--no-rectify"]) == 2
+    assert "--no-rectify applies to --model egodepth" in capsys.readouterr().err
+    # --rectify with the data's own (identity) maps: the same prediction, recorded as rectified
+    assert main(["predict", "--model", "egodepth", "--checkpoint", str(slim), "--data", str(seq["data"]), "--dt",
+                 "1", "--out", str(tmp_path / "rect.h5"), "--no-progress", "--rectify", "--calib",
+                 str(seq["calib_dir"])]) == 0
+    rect = read_result(tmp_path / "rect.h5")
+    assert rect.attrs["rectified_events"]
+    np.testing.assert_array_equal(rect.extras["depth_m"], full.extras["depth_m"])
     assert main(["train", "--model", "egodepth", "--data", str(seq["data"]), "--out", str(tmp_path / "r2"),
                  "--config", str(cfg), "--no-progress"]) == 2
     assert "calib" in capsys.readouterr().err
@@ -126,3 +136,45 @@ def test_a_calibration_of_another_size_is_named(trained, tmp_path, capsys):
     with pytest.raises(ValueError, match=r"calibration .*camchain.*: StereoEventWindowDataset: .*"
                                          r"sim_outdoor_driving_s2_data.hdf5: .*wrong calibration"):
         train_egodepth(cfg, other["data"], tmp_path / "run", progress=False)
+
+
+def test_rectified_prediction_returns_raw_grid_outputs(trained, tmp_path):
+    """Events mirrored left-right with maps that mirror them back: rectify=True gives the original file's
+    prediction, its depth and flow mirrored onto the raw grid (the flow's x component negated, the maps'
+    Jacobian); identity maps (the simulator's) change nothing."""
+    import shutil
+
+    import h5py
+
+    from eval.calibration import write_rectification_maps
+
+    seq, ckpt = trained
+    base = read_result(predict_egodepth(ckpt, seq["data"], 1, tmp_path / "base.h5", progress=False))
+    same = read_result(predict_egodepth(ckpt, seq["data"], 1, tmp_path / "same.h5", progress=False, rectify=True,
+                                        calib=seq["calib_dir"]))
+    assert same.attrs["rectified_events"] and not base.attrs["rectified_events"]
+    np.testing.assert_array_equal(same.flow_px_per_s, base.flow_px_per_s)
+    np.testing.assert_array_equal(same.extras["depth_m"], base.extras["depth_m"])
+    h, w = base.sensor_size
+    data = tmp_path / "mirrored_data.hdf5"
+    shutil.copyfile(seq["data"], data)
+    with h5py.File(data, "r+") as f:
+        for side in ("left", "right"):
+            f[f"davis/{side}/events"][:, 0] = (w - 1) - f[f"davis/{side}/events"][:, 0]
+    calib = tmp_path / "mirrored_calib"
+    shutil.copytree(seq["calib_dir"], calib)
+    for f in calib.glob("*_map.txt"):
+        f.unlink()
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    write_rectification_maps(calib, "mirrored", (w - 1) - xx, yy, (w - 1) - xx, yy)
+    mir = read_result(predict_egodepth(ckpt, data, 1, tmp_path / "mir.h5", progress=False, rectify=True,
+                                       calib=calib))
+    np.testing.assert_array_equal(mir.extras["depth_m"], base.extras["depth_m"][..., ::-1])
+    np.testing.assert_array_equal(mir.flow_px_per_s[:, 0], -base.flow_px_per_s[:, 0, :, ::-1])
+    np.testing.assert_array_equal(mir.flow_px_per_s[:, 1], base.flow_px_per_s[:, 1, :, ::-1])
+    np.testing.assert_array_equal(mir.extras["angular_velocity_rad_per_s"], base.extras["angular_velocity_rad_per_s"])
+    nomaps = tmp_path / "nomaps"
+    nomaps.mkdir()
+    shutil.copy(next(calib.glob("camchain*.yaml")), nomaps)
+    with pytest.raises(ValueError, match="needs the calibration folder's maps"):
+        predict_egodepth(ckpt, data, 1, tmp_path / "x.h5", progress=False, rectify=True, calib=nomaps)
