@@ -27,24 +27,22 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .events import Events
+from .loss_kernels import sample
 
 __all__ = ["RawGrid", "RectifiedEventSource", "RectifiedSolver", "sample_bilinear"]
 
 
 def sample_bilinear(image: np.ndarray, qx: np.ndarray, qy: np.ndarray) -> np.ndarray:
     """``image`` (..., H, W) sampled bilinearly at the points ``(qx, qy)`` (same shape as each other; clamped
-    to the image)."""
-    h, w = image.shape[-2:]
-    x = np.clip(qx, 0.0, w - 1.0)
-    y = np.clip(qy, 0.0, h - 1.0)
-    x0 = np.minimum(np.floor(x).astype(np.int64), w - 1)
-    y0 = np.minimum(np.floor(y).astype(np.int64), h - 1)
-    x1 = np.minimum(x0 + 1, w - 1)
-    y1 = np.minimum(y0 + 1, h - 1)
-    fx = x - x0
-    fy = y - y0
-    return (image[..., y0, x0] * (1 - fx) * (1 - fy) + image[..., y0, x1] * fx * (1 - fy)
-            + image[..., y1, x0] * (1 - fx) * fy + image[..., y1, x1] * fx * fy)
+    to the image): :func:`cmax.loss_kernels.sample` at the clamped points, per leading index."""
+    img = np.asarray(image, dtype=np.float64)
+    h, w = img.shape[-2:]
+    lead = img.shape[:-2]
+    flat = img.reshape(-1, h, w)
+    xs = np.clip(np.asarray(qx, np.float64), 0.0, w - 1.0).ravel()
+    ys = np.clip(np.asarray(qy, np.float64), 0.0, h - 1.0).ravel()
+    out = np.stack([sample(flat, xs, ys, np.full(xs.size, c)) for c in range(flat.shape[0])])
+    return out.reshape(*lead, *np.shape(qx))
 
 
 @dataclass(frozen=True, eq=False)

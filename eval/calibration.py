@@ -366,10 +366,10 @@ class RectificationMaps:
     right_y: np.ndarray | None = None
 
 
-def calibration_maps(camchain, need_right: bool = True) -> RectificationMaps:
+def calibration_maps(camchain, need_right: bool = True, sensor_size=None) -> RectificationMaps:
     """The rectification maps beside a camchain YAML (its folder's one ``<scene>_left_x_map.txt`` and the
     rest of that scene's maps). Raises :class:`CalibrationError` naming the folder when they are not
-    there (``need_right``: the right camera's maps too)."""
+    there (``need_right``: the right camera's maps too), or are not of ``sensor_size`` (H, W) when given."""
     folder = Path(camchain).parent
     found = sorted(folder.glob("*_left_x_map.txt"))
     if len(found) != 1:
@@ -380,6 +380,10 @@ def calibration_maps(camchain, need_right: bool = True) -> RectificationMaps:
     if need_right and maps.right_x is None:
         raise CalibrationError(f"{folder}: {scene}_right_x_map.txt: missing (the right camera's events are "
                                "rectified too)")
+    if sensor_size is not None and maps.left_x.shape != tuple(sensor_size):
+        h, w = maps.left_x.shape
+        raise CalibrationError(f"{folder}: the rectification maps are {h}x{w} (H x W), the events "
+                               f"{sensor_size[0]}x{sensor_size[1]}")
     return maps
 
 

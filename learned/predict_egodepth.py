@@ -60,7 +60,7 @@ def _checkpoint_cameras(ckpt: dict, calib) -> tuple[PinholeCamera, float, str]:
     return left, float(c["right"]["baseline_m"]), str(c.get("calib", "checkpoint"))
 
 
-def _rectification(ckpt: dict, calib, calib_source: str, rectify: bool | None, size: tuple[int, int]):
+def _rectification(ckpt: dict, calib, rectify: bool | None, size: tuple[int, int]):
     """``(RawGrid, raw -> rectified events)`` when the events are to be rectified (``rectify``, or the
     checkpoint's training setting when None), else ``(None, None)``."""
     from functools import partial
@@ -76,12 +76,11 @@ def _rectification(ckpt: dict, calib, calib_source: str, rectify: bool | None, s
     try:
         if source is None:
             raise CalibrationError("the checkpoint names no calibration")
-        maps = calibration_maps(find_camchain(source), need_right=False)
+        maps = calibration_maps(find_camchain(source), need_right=False, sensor_size=size)
     except CalibrationError as exc:
         raise ValueError(f"rectifying the events (the checkpoint was trained with rectify = true) needs the "
-                         f"calibration folder's maps: {exc}; pass --calib with the folder") from exc
-    if maps.left_x.shape != tuple(size):
-        raise ValueError(f"{calib_source}: the rectification maps are {maps.left_x.shape}, the events {size}")
+                         f"calibration folder's maps, of the events' size: {exc}; pass --calib with the "
+                         "folder") from exc
     return RawGrid(maps.left_x, maps.left_y), partial(rectify_events, map_x=maps.left_x, map_y=maps.left_y)
 
 
@@ -139,7 +138,7 @@ def predict_egodepth(checkpoint: str | os.PathLike, data_file: str | os.PathLike
         if region == "crop" and (ch > big_h or cw > big_w):
             raise ValueError(f"the checkpoint's crop {ch} x {cw} (H x W) is larger than the sensor of {data_file}, "
                              f"{big_h} x {big_w}; use region='full' (--full-sensor)")
-        grid, rectify_fn = _rectification(ckpt, calib, calib_source, rectify, (big_h, big_w))
+        grid, rectify_fn = _rectification(ckpt, calib, rectify, (big_h, big_w))
         y0, x0 = (big_h - ch) // 2, (big_w - cw) // 2
         pad_h, pad_w = -(-big_h // 16) * 16, -(-big_w // 16) * 16
         intr = torch.tensor([cam.fx, cam.fy, cam.cx, cam.cy], dtype=torch.float64)

@@ -217,6 +217,9 @@ def _egomotion_solver(args, source):
             calib = read_camera(path, "cam1" if camera_name == "right" else "cam0")
         cam = _pinhole(calib, "cam1" if camera_name == "right" else "cam0")
         cam.check_sensor_size(source.sensor_size)
+        # the rectification maps, read once (both cameras' for the stereo solver)
+        maps = (calibration_maps(path, need_right=args.method == "stereo-egomotion" or camera_name == "right",
+                                 sensor_size=tuple(source.sensor_size)) if args.rectify else None)
         config = EgomotionConfig() if args.rigid_init is None else EgomotionConfig(rigid_init=args.rigid_init)
         config = _with_settings(config, args.settings)
         attrs = {"solver": config.to_attrs(), "calibration_file": str(path.resolve())}
@@ -233,8 +236,7 @@ def _egomotion_solver(args, source):
             right_cam = _pinhole(stereo.right, "cam1")
             right = MvsecData(source.path, "right", tuple(source.sensor_size))
             _check_right_events(right)
-            if args.rectify:
-                maps = calibration_maps(path, need_right=True)
+            if maps is not None:
                 right = RectifiedEventSource(right, partial(rectify_events, map_x=maps.right_x, map_y=maps.right_y))
             extra = {} if args.stereo_right_weight is None else {"refine_right_weight": args.stereo_right_weight}
             if args.no_static_depth:
@@ -246,12 +248,8 @@ def _egomotion_solver(args, source):
             attrs["linear_velocity_unit"] = "m/s"
             attrs["inverse_depth_unit"] = "1/m"
             attrs["baseline_m"] = right_cam.baseline_m
-        if args.rectify:
-            maps = calibration_maps(path, need_right=camera_name == "right")
+        if maps is not None:
             mx, my = (maps.right_x, maps.right_y) if camera_name == "right" else (maps.left_x, maps.left_y)
-            if mx.shape != tuple(source.sensor_size):
-                raise CalibrationError(f"{path.parent}: the rectification maps are {mx.shape[0]}x{mx.shape[1]} "
-                                       f"(H x W), the events {source.sensor_size[0]}x{source.sensor_size[1]}")
             solver = RectifiedSolver(solver, partial(rectify_events, map_x=mx, map_y=my), mx, my)
             attrs["rectified_events"] = True
     except (CameraError, CalibrationError) as exc:
