@@ -25,6 +25,8 @@ Bad windows never stop a run; they are recorded with zero flow, NaN losses and a
 
 * ``zero_duration``: ``t1 <= t0``, or all the window's events share one timestamp;
 * ``too_few_events``: fewer than ``min_events`` events (checked before the events are read);
+* ``too_few_pixels`` (the patch and egomotion solvers): the events fall on fewer than ``min_pixels``
+  distinct pixels (a hot pixel or a few of them);
 * ``invalid_events: <message>``: the window's events hold invalid values
   (:class:`cmax.events.EventValuesError`: NaN/inf, a polarity that is no encoding, times out of
   order); the message names the file, key and rows where the source does;

@@ -49,7 +49,7 @@ import numpy as np
 from scipy.optimize import minimize
 
 from .camera import PinholeCamera
-from .events import Events
+from .events import Events, distinct_pixels
 from .fused_bfgs import minimize_linear_field
 from .motion_models import DenseRigidBasis, RigidField, RotationField, rotation_basis
 from .patch_flow import PatchFlowConfig, PatchFlowSolver, _blas_controller
@@ -81,7 +81,10 @@ class EgomotionConfig:
         default; its per-evaluation Python overhead was about 0.12 ms of a 0.4-0.6 ms evaluation).
     search_range_px, search_steps, roll_steps, search_max_events, search_scale: the rotation search grid
         (``search_steps`` per pitch/yaw axis, ``roll_steps`` for roll; < 2 disables the search).
-    min_events: fewer events -> ``too_few_events``. min_improvement: relative loss decrease below which
+    min_events: fewer events -> ``too_few_events``. min_pixels: events on fewer distinct pixels ->
+        ``too_few_pixels`` (a hot pixel or a line of them: no motion can be read from that, and the 6-DoF
+        model's per-patch depths would otherwise spread such events apart and call it motion).
+        min_improvement: relative loss decrease below which
         a window is ``no_motion``. score_max_events: events (stride subsample, 0 = all) of the
         full-resolution ``loss_before`` / ``loss_after`` (the same as the last rotation level's by default,
         which then shares its canvas coordinates and normalisation).
@@ -135,6 +138,7 @@ class EgomotionConfig:
     search_max_events: int = 500
     search_scale: float = 0.25
     min_events: int = 100
+    min_pixels: int = 32
     min_improvement: float = 0.02
     score_max_events: int = 8000
     depth_patch_sizes: tuple[int, ...] = (64, 32)
@@ -182,6 +186,8 @@ class EgomotionConfig:
             raise ValueError(f"unknown rigid_init {self.rigid_init!r}; use one of {RIGID_INITS}")
         if self.init_patch_size < 1 or self.init_directions < 1 or self.init_min_events < 1:
             raise ValueError("init_patch_size, init_directions and init_min_events must be >= 1")
+        if self.min_pixels < 0:
+            raise ValueError(f"min_pixels must be >= 0 (0: off), got {self.min_pixels}")
 
     def to_attrs(self) -> dict:
         """Flat dict of plain values, for HDF5 attributes."""
@@ -200,7 +206,8 @@ class EgomotionResult:
         stored as ``inverse_depth``); see :meth:`extra_arrays`.
     loss_before / loss_after: timestamp loss at zero motion and at the solution (full resolution,
         divided by the touched cells at zero motion).
-    status: "ok", "no_motion" (velocities zero), "too_few_events", "zero_duration", or a stereo flag.
+    status: "ok", "no_motion" (velocities zero), "too_few_events", "too_few_pixels", "zero_duration", or a
+        stereo flag.
     """
 
     t0_s: float
@@ -285,6 +292,8 @@ class RotationSolver:
         if n < max(1, self.config.min_events):
             return "too_few_events"
         self.camera.check_sensor_size(events.sensor_size)
+        if distinct_pixels(events, self.shape[1], self.config.min_pixels) < self.config.min_pixels:
+            return "too_few_pixels"
         x = events.x.astype(np.float64)
         y = events.y.astype(np.float64)
         c = self.config

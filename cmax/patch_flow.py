@@ -59,7 +59,7 @@ from numba import njit
 from scipy.optimize import minimize
 from threadpoolctl import ThreadpoolController
 
-from .events import Events
+from .events import Events, distinct_pixels
 from .loss_kernels import TimestampLoss, splat
 from .patch_model import MODELS, PatchGrid, PatchSampler
 from .patch_scores import constant_patch_scores, patch_scores
@@ -93,7 +93,8 @@ class PatchFlowConfig:
     dither: per level, the amplitude in pixels of a fixed, seeded sub-pixel dither of the coordinates
         (0: off; finer at the fine levels, where it would blur); dither_seed: its seed.
     max_iter: L-BFGS iterations of each level; ftol: its relative tolerance on the loss.
-    min_events: windows with fewer events are flagged ``too_few_events``.
+    min_events: windows with fewer events are flagged ``too_few_events``; min_pixels: windows whose events
+        fall on fewer distinct pixels (a hot pixel, a line of them) are flagged ``too_few_pixels``.
     min_events_per_patch: finer grids are solved only while their patches hold, on average over the
         patches with events, at least this many events (sparse windows keep a coarser field).
     min_improvement: a solution that lowers the loss by less than this fraction of its zero-flow value
@@ -177,6 +178,7 @@ class PatchFlowConfig:
     max_iter: tuple[int, ...] = (20, 20, 15, 10)
     ftol: float = 1e-6
     min_events: int = 100
+    min_pixels: int = 32
     min_improvement: float = 0.05
     min_sharpening: float = 1.0
     min_events_per_patch: float = 20.0
@@ -235,6 +237,8 @@ class PatchFlowConfig:
             raise ValueError(f"min_sharpening must be a finite number >= 0, got {self.min_sharpening}")
         if self.final_context_rings < 0 or not self.no_motion_exit_ratio >= 0:
             raise ValueError("final_context_rings and no_motion_exit_ratio must be >= 0")
+        if self.min_pixels < 0:
+            raise ValueError(f"min_pixels must be >= 0 (0: off), got {self.min_pixels}")
 
     def to_attrs(self) -> dict:
         """Flat dict of plain values, for HDF5 attributes."""
@@ -763,6 +767,8 @@ class PatchFlowSolver:
             return flagged("too_few_events")
         if events.sensor_size is not None and tuple(events.sensor_size) != self.shape:
             raise ValueError(f"events' sensor size {events.sensor_size} does not match the solver's {self.shape}")
+        if distinct_pixels(events, w, c.min_pixels) < c.min_pixels:
+            return flagged("too_few_pixels")
 
         tau = (events.t - float(t0_s)) / duration
         rng = np.random.default_rng(c.dither_seed)

@@ -6,8 +6,9 @@ from scipy.ndimage import map_coordinates
 
 from cmax.camera import CameraError, PinholeCamera
 from cmax.egomotion import EgomotionConfig, EgomotionSolver, RotationSolver, sphere_directions
-from cmax.events import from_arrays
+from cmax.events import distinct_pixels, from_arrays
 from cmax.motion_models import rigid_flow_dense
+from cmax.patch_flow import PatchFlowConfig, PatchFlowSolver
 from cmax.stereo import StereoEgomotionSolver
 from cmax.synthetic import make_texture, make_window
 
@@ -235,6 +236,40 @@ def test_no_motion_is_flagged_not_diverged():
     # the patch-flow start finds no motion either, so the solve went on from the sweep (the fallback)
     s = EgomotionSolver(CAM)
     assert s._flow_start(win.events, win.t0_s, win.t1_s, s._prepare(win.events, win.t0_s, win.t1_s), [0]) is None
+
+
+def test_hot_pixels_are_flagged_not_solved():
+    # 3,000 events at random times on a line of 3 pixels: before the check the 6-DoF solve spread them
+    # apart with its per-patch depths (loss 0.51 -> 0.40) and called that motion, as did the patch solver
+    rng = np.random.default_rng(0)
+    n = 3000
+    x = rng.integers(100, 103, n).astype(np.float32)
+    t = np.sort(rng.random(n)) * 0.05
+    p = np.where(rng.random(n) < 0.5, 1, -1)
+    hot = from_arrays(x, np.full(n, 90.0, np.float32), t, p, sensor_size=SHAPE)
+    for solver in (RotationSolver(CAM), EgomotionSolver(CAM)):
+        r = solver.solve(hot, 0.0, 0.05)
+        assert r.status == "too_few_pixels" and np.all(np.isnan(r.angular_velocity_rad_per_s))
+    assert PatchFlowSolver(SHAPE).solve(hot, 0.0, 0.05).status == "too_few_pixels"
+    # off (0): the window is solved, and the 6-DoF answer is the spread the check guards against
+    off = EgomotionSolver(CAM, EgomotionConfig(min_pixels=0)).solve(hot, 0.0, 0.05)
+    assert off.status == "ok" and off.loss_after < 0.9 * off.loss_before
+    # 32 distinct pixels are enough, wherever the subsample falls (the exact count of all events decides)
+    # (6,029 events: the stride-3 subsample holds only some of the 29 line pixels)
+    x2 = np.concatenate([x, x, np.arange(29, dtype=np.float32) * 3 + 10])
+    y2 = np.concatenate([np.full(2 * n, 90.0, np.float32), np.full(29, 20.0, np.float32)])
+    t2 = np.concatenate([t, t, np.linspace(0, 0.05, 29)])
+    order = np.argsort(t2, kind="stable")
+    p2 = np.concatenate([p, p, np.ones(29, int)])[order]
+    ev2 = from_arrays(x2[order], y2[order], t2[order], p2, sensor_size=SHAPE)
+    sub = ev2.y[::3].astype(np.int64) * SHAPE[1] + ev2.x[::3].astype(np.int64)
+    assert np.unique(sub).shape[0] < 32
+    assert distinct_pixels(ev2, SHAPE[1], 32) == 32
+    assert RotationSolver(CAM).solve(ev2, 0.0, 0.05).status != "too_few_pixels"
+    with pytest.raises(ValueError, match="min_pixels must be >= 0"):
+        EgomotionConfig(min_pixels=-1)
+    with pytest.raises(ValueError, match="min_pixels must be >= 0"):
+        PatchFlowConfig(min_pixels=-1)
 
 
 def test_bad_input():
