@@ -20,6 +20,7 @@ PyYAML is not a dependency: :func:`read_camchain` parses the simple YAML subset 
 from __future__ import annotations
 
 import re
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -317,6 +318,45 @@ def stereo_extrinsics_from_rectification(left: CameraCalibration, right: CameraC
     out[:3, :3] = rr.T @ rl
     out[:3, 3] = rr.T @ t_rect
     return out
+
+
+class CalibrationWarning(UserWarning):
+    """A calibration that reads but whose values disagree with each other."""
+
+
+def extrinsics_mismatch(stereo: StereoCalibration, *, rel_tol: float = 0.05,
+                        angle_tol_deg: float = 1.0) -> str | None:
+    """Where cam1's ``T_cn_cnm1`` disagrees with the pose its rectification implies
+    (:func:`stereo_extrinsics_from_rectification`; the solvers take the baseline from ``P_right`` alone),
+    a sentence saying how; None where they agree or either is missing.
+
+    Disagreement: the baselines (translation lengths) differ by more than ``rel_tol`` of the
+    rectification's, or the translation directions or the rotations by more than ``angle_tol_deg``.
+    """
+    given = stereo.right.T_cn_cnm1
+    if given is None or stereo.left.rectification_matrix is None or stereo.left.projection_matrix is None \
+            or stereo.right.rectification_matrix is None or stereo.right.projection_matrix is None:
+        return None
+    implied = stereo_extrinsics_from_rectification(stereo.left, stereo.right)
+    tg, ti = given[:3, 3], implied[:3, 3]
+    bg, bi = float(np.linalg.norm(tg)), float(np.linalg.norm(ti))
+    problems = []
+    if not abs(bg - bi) <= rel_tol * bi:
+        problems.append(f"its baseline is {bg:.4f} m, the projection matrix's {bi:.4f} m")
+    elif bi > 0 and bg > 0:
+        cos = float(np.clip(tg @ ti / (bg * bi), -1.0, 1.0))
+        if np.degrees(np.arccos(cos)) > angle_tol_deg:
+            problems.append(f"its translation points {np.degrees(np.arccos(cos)):.1f} deg away from the "
+                            f"rectification's")
+    rel = given[:3, :3].T @ implied[:3, :3]
+    angle = float(np.degrees(np.arccos(np.clip((np.trace(rel) - 1.0) / 2.0, -1.0, 1.0))))
+    if not angle <= angle_tol_deg:
+        problems.append(f"its rotation differs from the rectification's by {angle:.1f} deg")
+    if not problems:
+        return None
+    return ("cam1's T_cn_cnm1 disagrees with the rectification (rectification_matrix of both cameras, "
+            "projection_matrix of cam1): " + "; ".join(problems) + ". The solvers and the stereo losses use "
+            "the projection matrix's baseline; check that both come from the same calibration.")
 
 
 def rectify_events(events: Events, map_x, map_y, *, drop_outside: bool = True) -> Events:
@@ -666,7 +706,8 @@ def read_camchain(yaml_path) -> StereoCalibration:
 
     Per camera: intrinsics [fx, fy, cx, cy], distortion_model (equidistant), distortion_coeffs,
     resolution [W, H], rectification_matrix (3x3), projection_matrix (3x4), T_cn_cnm1 (4x4, cam1).
-    Other keys (T_cam_imu, rostopic, ...) are kept in ``CameraCalibration.extras``.
+    Other keys (T_cam_imu, rostopic, ...) are kept in ``CameraCalibration.extras``. A ``T_cn_cnm1`` that
+    disagrees with the rectification (:func:`extrinsics_mismatch`) gives a :class:`CalibrationWarning`.
     """
     path, data = _camchain_mapping(yaml_path, ("cam0", "cam1"))
     left = _camera_from_yaml(data["cam0"], "cam0", str(path))
@@ -674,7 +715,11 @@ def read_camchain(yaml_path) -> StereoCalibration:
     if left.resolution != right.resolution:
         raise CalibrationError(f"{path}: mismatched resolution cam0 {left.resolution} vs cam1 "
                                f"{right.resolution}")
-    return StereoCalibration(left, right)
+    stereo = StereoCalibration(left, right)
+    problem = extrinsics_mismatch(stereo)
+    if problem:
+        warnings.warn(f"{path}: {problem}", CalibrationWarning, stacklevel=2)
+    return stereo
 
 
 def _fmt(v) -> str:

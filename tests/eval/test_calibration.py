@@ -1,5 +1,9 @@
 """Calibration: equidistant model, rectification, camchain YAML and map files, rectified events."""
 
+import dataclasses
+import re
+import warnings
+
 import numpy as np
 import pytest
 
@@ -10,9 +14,11 @@ from eval.calibration import (
     MVSEC_INDOOR_FLYING_STEREO,
     MVSEC_OUTDOOR_DAY_LEFT,
     CalibrationError,
+    CalibrationWarning,
     CameraCalibration,
     StereoCalibration,
     distort_equidistant,
+    extrinsics_mismatch,
     find_camchain,
     parse_simple_yaml,
     raw_to_rectified,
@@ -27,6 +33,8 @@ from eval.calibration import (
     write_camchain,
     write_rectification_maps,
 )
+from eval.simulator.camera import StereoRig
+from eval.simulator.simulate import _calibration
 
 K_MVSEC = MVSEC_INDOOR_FLYING_LEFT.distortion_coeffs
 
@@ -147,6 +155,34 @@ cam1:
   - [0.0, 199.6530123165822, 126.81215684365904, 0.0]
   - [0.0, 0.0, 1.0, 0.0]
 """
+
+
+def test_extrinsics_that_disagree_with_the_rectification_warn(tmp_path):
+    path = tmp_path / "camchain-imucam-indoor_flying.yaml"
+    path.write_text(KALIBR_SAMPLE)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        st = read_camchain(path)  # T's 0.1 m against P's 0.09988 m: one calibration
+    assert extrinsics_mismatch(st) is None
+    sim = _calibration(StereoRig(baseline_m=0.12))
+    assert extrinsics_mismatch(sim) is None  # the simulator writes both from one rig
+    def rot_z(deg):
+        c, s_ = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+        return np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
+
+    def with_T(R=None, t=(-0.1, 0.0, 0.0)):
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = np.eye(3) if R is None else R, t
+        return StereoCalibration(st.left, dataclasses.replace(st.right, T_cn_cnm1=T))
+
+    assert extrinsics_mismatch(with_T(rot_z(0.9))) is None  # within the 1 deg tolerance
+    assert "its baseline is 0.2000 m, the projection matrix's 0.0999 m" in extrinsics_mismatch(with_T(t=(-0.2, 0, 0)))
+    assert "translation points 2.9 deg away" in extrinsics_mismatch(with_T(t=(-0.1, 0.005, 0)))
+    assert "rotation differs from the rectification's by 2.0 deg" in extrinsics_mismatch(with_T(rot_z(2.0)))
+    # read_camchain warns with the file's path (a baseline of 0.2 m in T, 0.1 m in P)
+    path.write_text(KALIBR_SAMPLE.replace("[1.0, 0.0, 0.0, -0.1]", "[1.0, 0.0, 0.0, -0.2]", 1))
+    with pytest.warns(CalibrationWarning, match=re.escape(str(path)) + ": cam1's T_cn_cnm1 disagrees.*0.2000 m"):
+        read_camchain(path)
 
 
 def test_read_kalibr_style_camchain(tmp_path):
