@@ -298,10 +298,10 @@ def load_npz(path: str | Path, sensor_size: tuple[int, int] | None = None, *,
 
 def distinct_pixels(events: Events, width: int, enough: int) -> int:
     """Distinct pixels (integer parts of ``x``, ``y`` on a sensor ``width`` wide) the events fall on: the
-    count of a stride subsample of about 2,000 events where that reaches ``enough``, else the exact count
+    count of a stride subsample of about 8 ``enough`` events where that reaches ``enough``, else the exact count
     of all events (the solvers' hot-pixel test: cheap on every ordinary window)."""
     n = len(events)
-    stride = max(1, n // 2000)
+    stride = max(1, n // max(8 * enough, 1))
     for step in ((stride, 1) if stride > 1 else (1,)):
         idx = events.y[::step].astype(np.int64) * width + events.x[::step].astype(np.int64)
         count = int(np.unique(idx).shape[0])

@@ -255,14 +255,14 @@ def test_hot_pixels_are_flagged_not_solved():
     off = EgomotionSolver(CAM, EgomotionConfig(min_pixels=0)).solve(hot, 0.0, 0.05)
     assert off.status == "ok" and off.loss_after < 0.9 * off.loss_before
     # 32 distinct pixels are enough, wherever the subsample falls (the exact count of all events decides)
-    # (6,029 events: the stride-3 subsample holds only some of the 29 line pixels)
+    # (6,029 events: the stride-23 subsample holds only some of the 29 line pixels)
     x2 = np.concatenate([x, x, np.arange(29, dtype=np.float32) * 3 + 10])
     y2 = np.concatenate([np.full(2 * n, 90.0, np.float32), np.full(29, 20.0, np.float32)])
     t2 = np.concatenate([t, t, np.linspace(0, 0.05, 29)])
     order = np.argsort(t2, kind="stable")
     p2 = np.concatenate([p, p, np.ones(29, int)])[order]
     ev2 = from_arrays(x2[order], y2[order], t2[order], p2, sensor_size=SHAPE)
-    sub = ev2.y[::3].astype(np.int64) * SHAPE[1] + ev2.x[::3].astype(np.int64)
+    sub = ev2.y[::23].astype(np.int64) * SHAPE[1] + ev2.x[::23].astype(np.int64)
     assert np.unique(sub).shape[0] < 32
     assert distinct_pixels(ev2, SHAPE[1], 32) == 32
     assert RotationSolver(CAM).solve(ev2, 0.0, 0.05).status != "too_few_pixels"
