@@ -328,7 +328,8 @@ def extrinsics_mismatch(stereo: StereoCalibration, *, rel_tol: float = 0.05,
                         angle_tol_deg: float = 1.0) -> str | None:
     """Where cam1's ``T_cn_cnm1`` disagrees with the pose its rectification implies
     (:func:`stereo_extrinsics_from_rectification`; the solvers take the baseline from ``P_right`` alone),
-    a sentence saying how; None where they agree or either is missing.
+    a sentence saying how; None where they agree, where either is missing, or where ``P_right`` holds no
+    baseline (the stereo methods raise their own error on that).
 
     Disagreement: the baselines (translation lengths) differ by more than ``rel_tol`` of the
     rectification's, or the translation directions or the rotations by more than ``angle_tol_deg``.
@@ -340,6 +341,8 @@ def extrinsics_mismatch(stereo: StereoCalibration, *, rel_tol: float = 0.05,
     implied = stereo_extrinsics_from_rectification(stereo.left, stereo.right)
     tg, ti = given[:3, 3], implied[:3, 3]
     bg, bi = float(np.linalg.norm(tg)), float(np.linalg.norm(ti))
+    if bi == 0.0:
+        return None  # no stereo baseline in P at all: the stereo methods stop on that with their own error
     problems = []
     if not abs(bg - bi) <= rel_tol * bi:
         problems.append(f"its baseline is {bg:.4f} m, the projection matrix's {bi:.4f} m")

@@ -546,6 +546,16 @@ def _run_tables(args) -> int:
 
 # -- simulate -------------------------------------------------------------------------------------------
 
+def _refuse_existing(paths, overwrite: bool, command: str) -> None:
+    """CliError naming the first of ``paths`` that exists, unless ``overwrite`` (``cmax solve``'s rule:
+    an existing output is never replaced without ``--overwrite``)."""
+    if overwrite:
+        return
+    for path in paths:
+        if Path(path).exists():
+            raise CliError(f"{path} exists; pass --overwrite to replace it (cmax {command})")
+
+
 def _add_simulate(p: argparse.ArgumentParser) -> None:
     p.add_argument("scene", metavar="SCENE", nargs="?", help="scene name (cmax simulate --list)")
     p.add_argument("--out", default=None, metavar="DIR", help="output folder (NAME_data.hdf5, NAME_gt.hdf5, "
@@ -556,6 +566,7 @@ def _add_simulate(p: argparse.ArgumentParser) -> None:
     p.add_argument("--camera-scale", type=float, default=1.0, metavar="F",
                    help="scale of the cameras' resolution and intrinsics (default 1: the DAVIS 346's 346 x 260)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing sequence of that name")
     p.add_argument("--list", action="store_true", help="list the scenes and exit")
 
 
@@ -581,6 +592,9 @@ def _run_simulate(args) -> int:
     if not (math.isfinite(args.camera_scale) and 0 < args.camera_scale <= 4):
         raise CliError(f"--camera-scale must be in (0, 4], got {args.camera_scale}")
     extra = {} if args.camera_scale == 1.0 else {"camera_scale": float(args.camera_scale)}
+    name = args.name or f"sim_{args.scene}_s{args.seed}"
+    _refuse_existing([Path(args.out) / f"{name}{suffix}" for suffix in ("_data.hdf5", "_gt.hdf5", "_calib")],
+                     args.overwrite, "simulate")
     paths = simulate(args.scene, args.out, name=args.name, duration_s=float(args.duration), seed=int(args.seed),
                      progress=not args.no_progress, **extra)
     counts = paths.get("num_events", {})
@@ -709,6 +723,7 @@ def _add_predict(p: argparse.ArgumentParser) -> None:
                            "outputs on the raw grid (default: as the checkpoint was trained, its rectify setting)")
     rect.add_argument("--no-rectify", action="store_false", dest="rectify",
                       help="--model egodepth: do not rectify the events, whatever the checkpoint was trained with")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing result")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -724,6 +739,9 @@ def _run_predict(args) -> int:
         raise CliError(("--rectify" if args.rectify else "--no-rectify") + " applies to --model egodepth")
     if args.model == "egodepth" and args.camera != "left":
         raise CliError("--model egodepth predicts for the left camera (the stereo reference)")
+    if Path(args.out).resolve() in (Path(args.data).resolve(), Path(args.checkpoint).resolve()):
+        raise CliError("--out must not be the --data file or the checkpoint")
+    _refuse_existing([args.out], args.overwrite, "predict")
     try:
         if args.model == "egodepth":
             from learned.predict_egodepth import predict_egodepth
@@ -759,6 +777,7 @@ def _add_baseline(p: argparse.ArgumentParser) -> None:
     p.add_argument("--calib", required=True, metavar="DIR_or_YAML",
                    help="rectified calibration of the --like result's camera (for the baseline's flow)")
     p.add_argument("--out", required=True, metavar="BASE.h5", help="result file to write")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing result (and --save-stats file)")
 
 
 def _run_baseline(args) -> int:
@@ -777,6 +796,7 @@ def _run_baseline(args) -> int:
         raise CliError("--out must not be the --like file")
     if args.save_stats is not None and args.train_gt is None:
         raise CliError("--save-stats needs --train-gt (the statistics are computed from the GT files)")
+    _refuse_existing([args.out] + ([args.save_stats] if args.save_stats else []), args.overwrite, "baseline")
     like = read_result(args.like)
     path = _camchain_path(args.calib)
     try:
@@ -880,7 +900,8 @@ def _run_trajectory(args) -> int:
 COMMANDS = [
     ("demo", "the main job: CMax solvers and the network side by side on simulated sequences (or --mvsec DIR)",
      _add_demo, _run_demo),
-    ("solve", "per-patch optical flow on every window of an event file", _add_solve, _run_solve),
+    ("solve", "per-patch optical flow or egomotion (--method) on every window of an event file", _add_solve,
+     _run_solve),
     ("evaluate", "score a result file against MVSEC ground truth (metrics.json, figures)", _add_evaluate,
      _run_evaluate),
     ("tables", "the paper's result tables from evaluation folders", _add_tables, _run_tables),

@@ -346,7 +346,7 @@ def _run_egodepth(name: str, paths: dict, out: Path, checkpoint: Path, jobs: int
     stats = checkpoint.with_name(checkpoint.stem + "_training_stats.json")
     results[(METHOD_BASELINE, 1)] = runs / "baseline_dt1.h5"
     _cmax(["baseline", "--like", str(results[(METHOD_EGODEPTH, 1)]), "--train-stats", str(stats), "--calib",
-           str(paths["calib"]), "--out", str(results[(METHOD_BASELINE, 1)])], f"the baseline on {name}")
+           str(paths["calib"]), "--out", str(results[(METHOD_BASELINE, 1)]), "--overwrite"], f"the baseline on {name}")
     _evaluate_all(name, paths, results, out, progress, all_windows, figures)
     return results
 

@@ -80,6 +80,11 @@ def test_cli(tmp_path, capsys):
     assert "depth 5.000 m" in captured.out
     r = read_result(out)
     np.testing.assert_allclose(r.extras["depth_m"][0], 5.0, atol=0.01)
+    again = ["baseline", "--like", str(like), "--train-gt", str(gt), "--calib", str(calib), "--out", str(out)]
+    assert main(again) == 2 and f"{out} exists; pass --overwrite" in capsys.readouterr().err
+    assert main(again + ["--overwrite"]) == 0
+    capsys.readouterr()
+    np.testing.assert_array_equal(read_result(out).extras["depth_m"], r.extras["depth_m"])
     rc = main(["baseline", "--like", str(like), "--train-gt", str(tmp_path / "none_gt.hdf5"), "--calib", str(calib),
                "--out", str(tmp_path / "b2.h5")])
     assert rc == 2 and "none_gt.hdf5" in capsys.readouterr().err

@@ -126,6 +126,13 @@ def test_simulate_wiring(tmp_path, capsys, monkeypatch):
     assert seen == {"scene": "rotation", "out_dir": str(tmp_path), "name": "x", "duration_s": 0.5, "seed": 3,
                     "progress": False}
     assert "left 7 events" in stdout and "x_data.hdf5" in stdout
+    # an existing sequence of that name is kept unless --overwrite (the check runs before simulating)
+    (tmp_path / "x_gt.hdf5").write_bytes(b"old")
+    seen.clear()
+    rc, _, err = cli(capsys, "simulate", "rotation", "--out", tmp_path, "--name", "x", "--no-progress")
+    assert rc == 2 and f"{tmp_path / 'x_gt.hdf5'} exists; pass --overwrite" in err and not seen
+    rc, _, err = cli(capsys, "simulate", "rotation", "--out", tmp_path, "--name", "x", "--overwrite", "--no-progress")
+    assert rc == 0 and seen["name"] == "x", err
     rc, stdout, _ = cli(capsys, "simulate", "--list")
     assert rc == 0 and stdout.split() == list(sim.list_scenes())
     for argv, msg in ((["simulate", "nowhere", "--out", tmp_path], "unknown scene"),

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 
+import numpy as np
 import pytest
 
 from cmax.result_file import read_result
@@ -55,6 +56,19 @@ def test_train_resume_predict(sim, tmp_path, capsys):
     assert rc == 0, err
     r = read_result(pred)
     assert f"{len(r)} windows" in out and r.flow_px_per_s.shape[1:] == (2, 65, 86)
+    # an existing result is kept unless --overwrite, which replaces it with the same prediction
+    before = pred.read_bytes()
+    rc, _, err = cli(capsys, "predict", "--checkpoint", run / "checkpoint.pt", "--data", sim["data"], "--dt", 1,
+                     "--out", pred, "--no-progress")
+    assert rc == 2 and f"{pred} exists; pass --overwrite" in err and pred.read_bytes() == before
+    for out_arg in (sim["data"], run / "checkpoint.pt"):
+        rc, _, err = cli(capsys, "predict", "--checkpoint", run / "checkpoint.pt", "--data", sim["data"], "--dt", 1,
+                         "--out", out_arg, "--overwrite", "--no-progress")
+        assert rc == 2 and "--out must not be the --data file or the checkpoint" in err
+    rc, _, err = cli(capsys, "predict", "--checkpoint", run / "checkpoint.pt", "--data", sim["data"], "--dt", 1,
+                     "--out", pred, "--overwrite", "--no-progress")
+    assert rc == 0, err
+    np.testing.assert_array_equal(read_result(pred).flow_px_per_s, r.flow_px_per_s)
 
 
 def test_bad_input(sim, tmp_path, capsys):
