@@ -29,7 +29,7 @@ import argparse
 import numpy as np
 
 from cmax.mvsec import MvsecData
-from cmax.result_file import read_result
+from cmax.result_file import inverse_depth_is_metric, read_result
 from eval.mvsec_gt import MvsecGT
 
 __all__ = ["depth_structure", "main"]
@@ -50,6 +50,8 @@ def depth_structure(data_path, gt_path, result_path, cutoff_m: float = 10.0) -> 
     key = next((k for k in ("depth_m", "inverse_depth") if k in r.extras), None)
     if key is None:
         raise ValueError(f"{result_path}: neither 'depth_m' nor 'inverse_depth' (not a metric depth result)")
+    if key == "inverse_depth" and not inverse_depth_is_metric(r.attrs):
+        raise ValueError(f"{result_path}: its inverse_depth is {r.attrs['inverse_depth_unit']!r}, not metric")
     gt = MvsecGT(gt_path)
     dts = gt.depth_ts
     corr, err, const, scaled = [], [], [], []

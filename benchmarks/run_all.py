@@ -10,12 +10,12 @@ A separate process per benchmark keeps one's warm caches and thread pools from t
 from __future__ import annotations
 
 import argparse
-import os
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
+
+from cmax.atomic import write_text_atomic
 
 __all__ = ["BENCHMARKS", "main"]
 
@@ -50,11 +50,7 @@ def main() -> int:
         if proc.returncode:
             failed.append(name)
     if args.out:
-        out = Path(args.out).resolve()
-        fd, tmp = tempfile.mkstemp(prefix=out.name + ".", suffix=".tmp", dir=out.parent)
-        with os.fdopen(fd, "w") as f:
-            f.write("\n".join(chunks))
-        os.replace(tmp, out)
+        write_text_atomic(Path(args.out).resolve(), "\n".join(chunks))
     if failed:
         print(f"FAILED: {', '.join(failed)}", file=sys.stderr)
         return 1

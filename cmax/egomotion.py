@@ -36,8 +36,11 @@ most simulated driving windows (measured: see :class:`EgomotionConfig`).
 
 **Monocular scale convention:** ``|v| = 1`` (a unit vector: only the direction is observable); the
 inverse depth is then in units of 1 / (distance travelled per second), i.e. ``rho_true |v_true|``,
-stored as ``relative_inverse_depth``. ARPE scores the direction only. With a stereo pair
-(:mod:`cmax.stereo`) the scale becomes metric.
+stored as ``inverse_depth`` with the file attribute ``inverse_depth_unit`` saying so
+(:data:`cmax.result_file.RELATIVE_INVERSE_DEPTH_UNIT`); ``cmax evaluate`` scores it after a per-window
+median scale alignment, apart from metric depth. ARPE scores the direction only. With a stereo pair
+(:mod:`cmax.stereo`) the scale becomes metric (``1/m``; the windows the stereo step flags keep their
+monocular depth as ``relative_inverse_depth``).
 """
 
 from __future__ import annotations
@@ -225,16 +228,18 @@ class EgomotionResult:
     num_events: int
     metric: bool = False
     extras: dict = field(default_factory=dict)
+    relative_depth_key: str = "inverse_depth"
 
     def extra_arrays(self) -> dict:
         """Per-window arrays for the result file: ``angular_velocity_rad_per_s`` (3,), and for the rigid
-        solvers ``linear_velocity`` (3,) and ``inverse_depth`` (H, W) (stereo, 1/m) or
-        ``relative_inverse_depth`` (monocular)."""
+        solvers ``linear_velocity`` (3,) and the inverse depth (H, W): ``inverse_depth`` where ``metric``
+        (1/m), else under ``relative_depth_key`` (the monocular solver's ``inverse_depth``; the stereo
+        solver's flagged windows, whose file's ``inverse_depth`` is metric, ``relative_inverse_depth``)."""
         out = {"angular_velocity_rad_per_s": np.asarray(self.angular_velocity_rad_per_s, np.float64),
                "evaluations": np.int64(self.evaluations)}
         if self.inverse_depth is not None:
             out["linear_velocity"] = np.asarray(self.linear_velocity, np.float64)
-            out["inverse_depth" if self.metric else "relative_inverse_depth"] = np.asarray(
+            out["inverse_depth" if self.metric else self.relative_depth_key] = np.asarray(
                 self.inverse_depth, np.float32)
         return {**out, **self.extras}
 

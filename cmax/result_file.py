@@ -71,6 +71,18 @@ REQUIRED_KEYS = ("t0_s", "t1_s", "flow_px_per_s", "loss_before", "loss_after", "
 _RESERVED = set(REQUIRED_KEYS) | set(_OPTIONAL_KEYS)
 
 
+METRIC_INVERSE_DEPTH_UNIT = "1/m"
+"""``inverse_depth_unit`` of a metric ``inverse_depth`` (the stereo solver's)."""
+RELATIVE_INVERSE_DEPTH_UNIT = "relative: 1 / (distance per second) at |v| = 1 (monocular; scale unknown)"
+"""``inverse_depth_unit`` of the monocular solver's ``inverse_depth`` (:mod:`cmax.egomotion`)."""
+
+
+def inverse_depth_is_metric(attrs: dict) -> bool:
+    """Whether a result file's ``inverse_depth`` is metric (1/m): its ``inverse_depth_unit`` attribute says
+    so, or there is none (a file written by hand, or by the stereo solver before the attribute)."""
+    return attrs.get("inverse_depth_unit", METRIC_INVERSE_DEPTH_UNIT) == METRIC_INVERSE_DEPTH_UNIT
+
+
 class ResultFileError(ValueError):
     """A result file (or data for one) that is missing a key or is inconsistent; names file and key."""
 

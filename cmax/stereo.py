@@ -399,7 +399,8 @@ class StereoEgomotionSolver:
         ref = float(t0_s) if reference_t0_s is None else float(reference_t0_s)
         if not float(t0_s) <= ref <= float(t1_s):
             raise ValueError(f"reference_t0_s {reference_t0_s!r} is outside the window [{t0_s!r}, {t1_s!r}]")
-        mono = self.mono.solve(events, t0_s, t1_s)
+        # a window the stereo step flags keeps its monocular depth apart from the file's metric one
+        mono = replace(self.mono.solve(events, t0_s, t1_s), relative_depth_key="relative_inverse_depth")
         static = mono.status == "no_motion" and self.depth_method == "matching" and self.static_depth
         if mono.status != "ok" and not static:
             return mono

@@ -45,7 +45,8 @@ Output, in ``out_dir`` (written atomically; nothing half-written):
      "windows": [{"k", "frame", "t0_s", "t1_s", "status", "aee", "outlier_pct", "n_pixels",
                   "n_events"}, ...],                                # NaN written as null
      "egomotion": {"arpe_deg", "arre_rad", "arre_norm", "n_windows"},   # when the result has velocities
-     "depth": {"10": m, "20": m, "30": m}, "depth_details": {...},      # when the result has depth
+     "depth": {"10": m, "20": m, "30": m}, "depth_details": {...},      # when the result has metric depth
+     "depth_scale_aligned": {"10": m, ...},   # instead, for a relative (monocular) inverse depth
      "figures": ["figures/window_00012.png", ...]}
 
   read by :func:`eval.tables.load_results`.
@@ -68,13 +69,18 @@ Optional depth and egomotion (used when the result file has these extra per-wind
   ``depth_details["skipped"]["nonfinite_prediction_<c>m"]``). Depth is scored on the windows whose
   flow is (status ``ok``), and also on those flagged :data:`DEPTH_ONLY_STATUSES` (the stereo solver's
   ``no_motion_depth``: the camera barely moves, the depth is metric from stereo matching alone);
-  ``depth_details["n_depth_only_windows"]`` counts the latter.
+  ``depth_details["n_depth_only_windows"]`` counts the latter. An ``inverse_depth`` whose file attribute
+  ``inverse_depth_unit`` is not ``1/m`` (the monocular solver's relative one,
+  :data:`cmax.result_file.RELATIVE_INVERSE_DEPTH_UNIT`) is scored after a per-window median scale
+  alignment (the prediction times the median GT / prediction ratio over the scored pixels), as
+  ``depth_scale_aligned``, never as metric ``depth`` (the tables show only the latter).
 * ``angular_velocity_rad_per_s`` (K, 3) and optionally ``linear_velocity`` (K, 3) (any unit; only
   the direction is scored): the camera's velocity in its own frame at ``t0``, constant over the
   window, so the predicted relative pose is ``R = exp(hat(w) (t1 - t0))``, ``t = v (t1 - t0)``; compared
   with ``inv(T_w_c(t0)) T_w_c(t1)`` of the GT poses (interpolated, :func:`eval.metrics.pose_at`):
   ARRE (rotation-angle norm) and, with ``linear_velocity``, ARPE. Without ``linear_velocity`` the
-  ``egomotion`` entry is replaced by ``rotation`` (``arre_rad`` only), which the tables ignore.
+  ``egomotion`` entry is replaced by ``rotation`` (``arre_rad`` only), which the tables show with an
+  empty ARPE cell.
 """
 
 from __future__ import annotations
@@ -93,7 +99,7 @@ from tqdm import tqdm
 from cmax.atomic import write_text_atomic
 from cmax.events import EventsError
 from cmax.mvsec import MvsecData, MvsecFormatError
-from cmax.result_file import ResultFileError, read_result, read_window_flow
+from cmax.result_file import ResultFileError, inverse_depth_is_metric, read_result, read_window_flow
 from cmax.stereo import NO_MOTION_DEPTH
 from eval.flow_gt import FlowGTError, propagate_flow_gt
 from eval.metrics import (
@@ -479,10 +485,12 @@ class _Parts:
 DEPTH_ONLY_STATUSES = (NO_MOTION_DEPTH,)
 
 
-def _depth_frame(inp: _Inputs, k: int, key: str, dts: np.ndarray, half: float, raw: bool):
+def _depth_frame(inp: _Inputs, k: int, key: str, dts: np.ndarray, half: float, raw: bool, align: bool = False):
     """(predicted depth [m], GT depth [m], event mask) of window ``k`` (the GT depth frame nearest its
     start; ``raw``: from ``depth_image_raw``), or None where no GT depth frame is within half a depth
-    period or the window has no event."""
+    period or the window has no event. ``align`` (a relative depth: the monocular solver's): the
+    prediction times the median ratio GT / prediction over the event pixels with GT depth under the
+    largest threshold (all NaN where no such pixel has a finite positive prediction)."""
     t0, t1, _, e0, e1 = inp.window(k)
     j = int(np.argmin(np.abs(dts - t0)))
     if abs(dts[j] - t0) > half or e1 <= e0:
@@ -493,7 +501,13 @@ def _depth_frame(inp: _Inputs, k: int, key: str, dts: np.ndarray, half: float, r
             pred = np.where(pred > 0, 1.0 / pred, np.inf)
     ev = inp.events(e0, e1)
     mask = event_count_image(ev.x, ev.y, inp.sensor_size) > 0
-    return pred, inp.gt.depth(j, raw=raw), mask
+    gt = inp.gt.depth(j, raw=raw)
+    if align:
+        with np.errstate(invalid="ignore"):
+            use = (mask & np.isfinite(gt) & (gt > 0) & (gt < max(_DEPTH_THRESHOLDS)) & np.isfinite(pred)
+                   & (pred > 0))
+        pred = pred * float(np.median(gt[use] / pred[use])) if use.any() else np.full_like(pred, np.nan)
+    return pred, gt, mask
 
 
 def _depth_times(inp: _Inputs):
@@ -513,13 +527,15 @@ def _depth_times(inp: _Inputs):
     return dts, 0.5 * float(np.median(np.diff(dts))) if dts.size > 1 else float("inf"), raw
 
 
-def _evaluate_depth(inp: _Inputs, ks: list[int], key: str) -> dict | None:
+def _evaluate_depth(inp: _Inputs, ks: list[int], key: str, align: bool = False) -> dict | None:
+    """The depth errors of windows ``ks`` (``{"depth": {threshold: error}, "details": ...}``); ``align``: of
+    the per-window median-scaled prediction (:func:`_depth_frame`), under ``"depth_scale_aligned"``."""
     times = _depth_times(inp)
     if times is None:
         return None
     per_frame, skipped = [], {}
     for k in ks:
-        frame = _depth_frame(inp, k, key, *times)
+        frame = _depth_frame(inp, k, key, *times, align)
         if frame is None:
             skipped["no_gt_depth_or_events"] = skipped.get("no_gt_depth_or_events", 0) + 1
             continue
@@ -533,16 +549,17 @@ def _evaluate_depth(inp: _Inputs, ks: list[int], key: str) -> dict | None:
                 skipped[name] = skipped.get(name, 0) + 1
         per_frame.append(scores)
     gt_key = "depth_image_raw" if times[2] else "depth_image_rect"
+    scale = {"scale": "per-window median of GT / prediction (a relative depth)"} if align else {}
     if not any(per_frame):
-        return {"details": {"source_key": key, "gt_key": gt_key, "n_frames": 0, "skipped": skipped}}
+        return {"details": {"source_key": key, "gt_key": gt_key, **scale, "n_frames": 0, "skipped": skipped}}
     agg = aggregate_depth_errors(per_frame)
-    return {"depth": {str(int(c)): v["error_m"] for c, v in agg.items()},
-            "details": {"source_key": key, "gt_key": gt_key,
+    return {"depth_scale_aligned" if align else "depth": {str(int(c)): v["error_m"] for c, v in agg.items()},
+            "details": {"source_key": key, "gt_key": gt_key, **scale,
                         "per_threshold": {str(int(c)): v for c, v in agg.items()}, "skipped": skipped}}
 
 
 def _depth_figures(inp: _Inputs, ks: list[int], key: str, out_dir: Path, count: int, sequence: str,
-                   method: str) -> list[str]:
+                   method: str, align: bool = False) -> list[str]:
     from eval.figures import save_depth_figure
 
     times = _depth_times(inp)
@@ -550,13 +567,14 @@ def _depth_figures(inp: _Inputs, ks: list[int], key: str, out_dir: Path, count: 
         return []
     written = []
     for k in _pick(ks, count):
-        frame = _depth_frame(inp, k, key, *times)
+        frame = _depth_frame(inp, k, key, *times, align)
         if frame is None:
             continue
         t0, t1, first, _, _ = inp.window(k)
         rel = Path("figures") / f"depth_{k:05d}.png"
         save_depth_figure(out_dir / rel, frame[1], frame[0], frame[2], max_depth_m=max(_DEPTH_THRESHOLDS),
-                          title=f"{method} on {sequence}, window {k} (frame {first}, {1e3 * (t1 - t0):.1f} ms)")
+                          title=f"{method} on {sequence}, window {k} (frame {first}, {1e3 * (t1 - t0):.1f} ms)"
+                          + (", median-scaled" if align else ""))
         written.append(str(rel))
     return written
 
@@ -792,13 +810,17 @@ def evaluate_flow(data_path, gt_path, pred_path, dt: int, protocol: str | FlowPr
                           if r["status"] in {f"pred_not_ok: {s}" for s in DEPTH_ONLY_STATUSES}
                           and (sec is None or (sec[0] <= r["t0_s"] and r["t1_s"] <= sec[1]))]
             depth_ks = sorted(eligible + depth_only)
-            d = _evaluate_depth(inp, depth_ks, depth_key)
+            # the monocular solver's inverse depth has no metric scale: scored median-scaled, apart
+            align = depth_key == "inverse_depth" and not inverse_depth_is_metric(inp.pred.attrs)
+            d = _evaluate_depth(inp, depth_ks, depth_key, align)
             if d is not None:
-                if "depth" in d:
-                    metrics["depth"] = d["depth"]
+                for name in ("depth", "depth_scale_aligned"):
+                    if name in d:
+                        metrics[name] = d[name]
                 metrics["depth_details"] = {**d["details"], "n_depth_only_windows": len(depth_only)}
                 if figures > 0:
-                    fig_paths += _depth_figures(inp, depth_ks, depth_key, out_dir, figures, sequence, method)
+                    fig_paths += _depth_figures(inp, depth_ks, depth_key, out_dir, figures, sequence, method,
+                                                align)
         if "angular_velocity_rad_per_s" in inp.pred.extras:
             e = _evaluate_egomotion(inp, eligible)
             if e is not None and "egomotion" in e:

@@ -13,6 +13,7 @@ fields it uses (written by the evaluation runner)::
      "protocol": {"name": str, ...},                       # FlowProtocol.to_dict()
      "sequence_metrics": {"aee": float, "outlier_pct": float, ...},
      "egomotion": {"arpe_deg": float, "arre_rad": float, "arre_norm": "angle" | "frobenius"},  # optional
+     "rotation": {"arre_rad": float, ...},                 # instead (a rotation-only result): ARPE "-"
      "depth": {"10": float, "20": float, "30": float}}      # optional, metres
 
 ``method`` defaults to the folder name holding the file; ``sequence_metrics`` may be absent in an
@@ -251,7 +252,7 @@ def egomotion_table(rows: Iterable[EgomotionRow], fmt: str = "markdown", include
             arpe, arre = r.results.get(seq, (None, None))
             cells += [_cell(arpe, 2), _cell(arre, 5)]
             n, total = r.coverage.get(seq, (0, 0))
-            if arpe is not None and n < total:
+            if (arpe is not None or arre is not None) and n < total:
                 partial.append(f"{r.method}, {seq}: {n} / {total}")
         body.append(cells)
     norms = sorted({f"{r.method}: {r.arre_norm}" for r in rows if r.arre_norm})
@@ -364,14 +365,16 @@ def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Resu
                 row.results[(seq, dt)] = (float(m["aee"]), float(m["outlier_pct"]))
                 if "n_windows" in m and "n_windows_total" in m:
                     row.coverage[(seq, dt)] = (int(m["n_windows"]), int(m["n_windows_total"]))
-            if "egomotion" in data:
-                e = data["egomotion"]
+            # a rotation-only result (no linear velocity) gives its row an ARRE and no ARPE
+            rotation_only = "egomotion" not in data and (data.get("rotation") or {}).get("arre_rad") is not None
+            if "egomotion" in data or rotation_only:
+                e = data["egomotion"] if not rotation_only else data["rotation"]
                 key = ("ego", method, seq)
                 if key in seen:
                     raise TableError(f"{path}: egomotion of {method} / {seq} already given by {seen[key]}{_RENAME}")
                 seen[key] = path
                 row_e = ego.setdefault(method, EgomotionRow(method, arre_norm=e.get("arre_norm")))
-                row_e.results[seq] = (float(e["arpe_deg"]), float(e["arre_rad"]))
+                row_e.results[seq] = (None if rotation_only else float(e["arpe_deg"]), float(e["arre_rad"]))
                 total = _windows_evaluated(data)
                 if "n_windows" in e and total is not None:
                     row_e.coverage[seq] = (int(e["n_windows"]), total)

@@ -50,7 +50,7 @@ from torch.utils.data import Dataset
 
 from cmax.camera import CameraError, PinholeCamera
 from cmax.mvsec import MvsecData, MvsecFormatError
-from cmax.result_file import ResultFileError, read_result, read_window_array
+from cmax.result_file import ResultFileError, inverse_depth_is_metric, read_result, read_window_array
 from cmax.stereo import NO_MOTION_DEPTH
 
 from .dataset import EventWindowDataset, _check_teacher, collate_event_windows
@@ -152,10 +152,12 @@ def _check_teacher_depth(tpath: Path, data_path: Path,
     except ResultFileError as exc:
         raise ValueError(f"StereoEventWindowDataset: teacher file {tpath}: {exc}") from exc
     extras = r.extras
-    if "inverse_depth" not in extras:
-        found = (" (it holds the monocular relative_inverse_depth: a monocular solve, or a stereo solve that solved "
-                 "no window)") if "relative_inverse_depth" in extras else ""
-        raise ValueError(f"StereoEventWindowDataset: teacher file {tpath}: missing key 'inverse_depth'{found}; "
+    if "inverse_depth" not in extras or not inverse_depth_is_metric(r.attrs):
+        found = (" (it holds the monocular relative_inverse_depth: a stereo solve that solved no window)"
+                 if "relative_inverse_depth" in extras else
+                 f" (its inverse_depth is {r.attrs.get('inverse_depth_unit')!r}: a monocular solve)"
+                 if "inverse_depth" in extras else "")
+        raise ValueError(f"StereoEventWindowDataset: teacher file {tpath}: no metric 'inverse_depth' (1/m){found}; "
                          f"a depth teacher is `cmax solve {data_path} --method stereo-egomotion --calib CALIB "
                          f"--window-events {num_events}`")
     motion = None

@@ -12,8 +12,9 @@ entry. Errors from bad input print one line ``cmax: error: ...`` and exit with s
 
 ``--method rotation|egomotion|stereo-egomotion --calib DIR_or_YAML`` solves egomotion instead
 (:mod:`cmax.egomotion`, :mod:`cmax.stereo`): the result file gains ``angular_velocity_rad_per_s``,
-``linear_velocity`` and ``relative_inverse_depth`` (monocular, |v| = 1) or metric ``inverse_depth``
-(stereo, from the right camera of the same MVSEC file), which ``cmax evaluate`` scores;
+``linear_velocity`` and ``inverse_depth`` (monocular: relative, |v| = 1, ``inverse_depth_unit`` says so;
+stereo: metric, 1/m, from the right camera of the same MVSEC file), which ``cmax evaluate`` scores
+(the monocular depth after a per-window median scale alignment);
 ``--flicker-filter [--flicker-hz HZ]`` drops flickering pixels' events first (:mod:`cmax.flicker`);
 ``--rectify`` solves on events rectified with the calibration folder's maps, the dense outputs on the
 raw grid (:mod:`cmax.rectified`);
@@ -60,7 +61,13 @@ from cmax.egomotion import RIGID_INITS
 from cmax.events import EventsError, load_npz
 from cmax.mvsec import MvsecData, MvsecFormatError
 from cmax.patch_flow import PatchFlowConfig, solve_patch_flow
-from cmax.result_file import ResultFileError, read_result, summarize
+from cmax.result_file import (
+    METRIC_INVERSE_DEPTH_UNIT,
+    RELATIVE_INVERSE_DEPTH_UNIT,
+    ResultFileError,
+    read_result,
+    summarize,
+)
 from cmax.stereo import DEPTH_METHODS, MATCH_WINDOWS
 from eval.evaluate import EvaluationError, evaluate_flow
 from eval.protocols import PROTOCOLS
@@ -228,7 +235,7 @@ def _egomotion_solver(args, source):
         elif args.method == "egomotion":
             solver = EgomotionSolver(cam, config)
             attrs["linear_velocity_unit"] = "unit vector (direction only; monocular scale |v| = 1)"
-            attrs["relative_inverse_depth_unit"] = "1 / (distance per second) at |v| = 1"
+            attrs["inverse_depth_unit"] = RELATIVE_INVERSE_DEPTH_UNIT
         else:
             if not isinstance(source, MvsecData) or camera_name != "left":
                 raise CliError("--method stereo-egomotion needs an MVSEC file and the left camera (the right "
@@ -246,7 +253,8 @@ def _egomotion_solver(args, source):
             solver = StereoEgomotionSolver(cam, right_cam, right, config, depth_method=args.stereo_depth, **extra)
             attrs["stereo"] = solver.settings()
             attrs["linear_velocity_unit"] = "m/s"
-            attrs["inverse_depth_unit"] = "1/m"
+            attrs["inverse_depth_unit"] = METRIC_INVERSE_DEPTH_UNIT
+            attrs["relative_inverse_depth_unit"] = RELATIVE_INVERSE_DEPTH_UNIT + " (windows the stereo step flagged)"
             attrs["baseline_m"] = right_cam.baseline_m
         if maps is not None:
             mx, my = (maps.right_x, maps.right_y) if camera_name == "right" else (maps.left_x, maps.left_y)
@@ -506,8 +514,15 @@ def _run_evaluate(args) -> int:
         e = m["egomotion"]
         print(f"  egomotion: ARPE {_fmt(e.get('arpe_deg'), 3)} deg, ARRE {_fmt(e.get('arre_rad'), 5)} rad "
               f"({e.get('arre_norm')} norm) over {e['n_windows']} windows")
+    elif "rotation" in m:
+        e = m["rotation"]
+        print(f"  rotation: ARRE {_fmt(e.get('arre_rad'), 5)} rad ({e.get('arre_norm', 'angle')} norm) over "
+              f"{e['n_windows']} windows")
     if "depth" in m:
         print("  depth error: " + ", ".join(f"{c} m: {_fmt(v, 3)} m" for c, v in m["depth"].items()))
+    if "depth_scale_aligned" in m:
+        print("  depth error, median-scaled (a relative depth): "
+              + ", ".join(f"{c} m: {_fmt(v, 3)} m" for c, v in m["depth_scale_aligned"].items()))
     print(f"  -> {m['path']}" + (f" (+ {len(m['figures'])} figures)" if m["figures"] else ""))
     return rc
 

@@ -74,7 +74,7 @@ def test_rotation_recovers_roll_of_synthetic_window():
     aee, mean = _aee(r.flow_px_per_s, win.flow_px_per_s)
     assert aee <= 0.05 * mean
     assert r.loss_after < r.loss_before
-    assert "relative_inverse_depth" not in r.extra_arrays()
+    assert "inverse_depth" not in r.extra_arrays() and "linear_velocity" not in r.extra_arrays()
 
 
 def test_rotation_recovers_3d_rotation_from_zero_start():
@@ -128,11 +128,12 @@ def test_rigid_motion_direction_and_depth_order(init):
     assert np.median(w_errors) < w_bound
     assert np.median(flow_errors) < flow_bound
     extras = r.extra_arrays()
-    assert extras["relative_inverse_depth"].shape == SHAPE and "inverse_depth" not in extras
+    # the monocular depth is the file's inverse_depth (its unit attribute says relative; cmax solve)
+    assert extras["inverse_depth"].shape == SHAPE and "relative_inverse_depth" not in extras
     # the inverse depth puts the box in front of the wall (true ratio 4; the 64 / 32 px bilinear depth
     # grid blurs the box edges): measured box / wall median 1.30-1.78 (flow start), 1.09-2.26 (sweep);
     # the assert is on the last seed's
-    d = extras["relative_inverse_depth"]
+    d = extras["inverse_depth"]
     assert np.median(d[box]) > 1.1 * np.median(d[~box])
 
 

@@ -44,7 +44,8 @@ def test_no_motion_windows_get_matched_depth():
                            (StereoEgomotionSolver(CAM, RIGHT, right), _barely_moving(seed=9)[1])):
         flagged = solver.solve(left, 0.0, 1.0, right_events=events)
         assert flagged.status == "no_motion" and not flagged.metric
-        assert "inverse_depth" not in flagged.extra_arrays()
+        # its monocular depth is kept apart from the file's metric inverse_depth
+        assert "inverse_depth" not in flagged.extra_arrays() and "relative_inverse_depth" in flagged.extra_arrays()
     assert StereoEgomotionSolver(CAM, RIGHT, right, static_depth=False).settings()["static_depth"] is False
 
 

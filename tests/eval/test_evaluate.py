@@ -12,11 +12,11 @@ from scipy.spatial.transform import Rotation
 
 import eval.evaluate as ev_mod
 from cmax.mvsec import MvsecData, write_mvsec_data
-from cmax.result_file import SolveResult, write_result
+from cmax.result_file import RELATIVE_INVERSE_DEPTH_UNIT, SolveResult, write_result
 from eval.evaluate import EvaluationError, evaluate_flow, match_frame_windows, sequence_name_from_path
 from eval.mvsec_gt import write_mvsec_gt
 from eval.protocols import EvaluatedSection, FlowProtocol, get_protocol
-from eval.tables import load_results
+from eval.tables import egomotion_table, load_results
 
 H, W = 30, 40
 V = np.array([60.0, -30.0])  # GT flow, px/s
@@ -406,11 +406,15 @@ def test_egomotion_hook(seq, tmp_path):
     assert e2["arre_rad"] == pytest.approx(np.linalg.norm(OMEGA) * durations.mean(), rel=1e-6)
     res = load_results([tmp_path / "out2"])
     assert res.egomotion[0].results["seq"][1] == pytest.approx(e2["arre_rad"])
-    # rotation only: no ARPE, so no egomotion row
+    # rotation only: no ARPE; its egomotion row has the ARRE and an empty ARPE cell
     pred3 = make_pred(tmp_path / "p3.h5", seq["data"], 1, lambda k, t0, t1: V,
-                      extras={"angular_velocity_rad_per_s": w})
+                      extras={"angular_velocity_rad_per_s": 2 * w})
     m3 = run(seq, pred3, tmp_path / "out3")
-    assert "egomotion" not in m3 and m3["rotation"]["arre_rad"] < 1e-6
+    assert "egomotion" not in m3 and m3["rotation"]["arre_rad"] == pytest.approx(e2["arre_rad"])
+    row = load_results([tmp_path / "out3"]).egomotion[0]
+    assert row.results["seq"] == (None, pytest.approx(e2["arre_rad"]))
+    table = egomotion_table([row], sequences=["seq"])
+    assert f"| toy | - | {e2['arre_rad']:.5f} |" in table
 
 
 def test_depth_hook(seq, tmp_path):
@@ -430,6 +434,33 @@ def test_depth_hook(seq, tmp_path):
     assert depth_figs == ["figures/depth_00000.png", "figures/depth_00015.png"]
     for rel in depth_figs:
         assert (tmp_path / "out3" / rel).read_bytes()[:8] == PNG
+
+
+def test_relative_inverse_depth_is_scored_median_scaled_apart(seq, tmp_path):
+    """The monocular solver's inverse depth (``inverse_depth_unit`` relative) has no metric scale: it is
+    scored after a per-window median scale alignment, as ``depth_scale_aligned``, never as ``depth``."""
+    k = 16
+    rel = {"method": "toy", "inverse_depth_unit": RELATIVE_INVERSE_DEPTH_UNIT}
+    flat = make_pred(tmp_path / "flat.h5", seq["data"], 1, lambda k, t0, t1: V, attrs=rel,
+                     extras={"inverse_depth": np.full((k, H, W), 0.25, np.float32)})
+    m = run(seq, flat, tmp_path / "flat")
+    # a constant depth against the constant 5 m GT: exact once scaled (1.0 m off as metric, test above)
+    assert "depth" not in m and m["depth_scale_aligned"] == {"10": 0.0, "20": 0.0, "30": 0.0}
+    assert m["depth_details"]["scale"].startswith("per-window median")
+    assert load_results([tmp_path / "flat"]).depth == []
+    # any scale of a structured inverse depth scores the same; the structure itself is an error
+    pattern = np.where((np.arange(W) // 3) % 2 == 0, 0.4, 0.6).astype(np.float32) * np.ones((k, H, 1), np.float32)
+    errors = []
+    for scale in (1.0, 7.0):
+        p = make_pred(tmp_path / f"s{scale}.h5", seq["data"], 1, lambda k, t0, t1: V, attrs=rel,
+                      extras={"inverse_depth": pattern * scale})
+        errors.append(run(seq, p, tmp_path / f"s{scale}")["depth_scale_aligned"]["10"])
+    assert errors[0] == pytest.approx(errors[1], rel=1e-5) and errors[0] > 0.1
+    # the same values with the metric unit are scored as metric depth
+    metric = make_pred(tmp_path / "metric.h5", seq["data"], 1, lambda k, t0, t1: V,
+                       attrs={"method": "toy", "inverse_depth_unit": "1/m"}, extras={"inverse_depth": pattern})
+    m2 = run(seq, metric, tmp_path / "metric")
+    assert "depth_scale_aligned" not in m2 and m2["depth"]["10"] > errors[0]
 
 
 def test_depth_is_scored_on_the_raw_grid_when_the_gt_has_it(tmp_path):

@@ -180,7 +180,7 @@ def test_rectification_maps_are_applied(seq):
 def test_depth_teacher_follows_the_crop_and_skips_flagged_windows(seq, tmp_path):
     paths, left, right = seq
     teacher, solved, rho = depth_teacher_file(paths, tmp_path, 800)
-    with pytest.raises(ValueError, match="missing key 'inverse_depth' .*monocular relative_inverse_depth"):
+    with pytest.raises(ValueError, match=r"no metric 'inverse_depth' \(1/m\) .*monocular relative_inverse_depth"):
         _dataset(seq, teacher_files=[solved])
     ds = _dataset(seq, random_crop=True, random_start=True, teacher_files=[teacher])
     for i in range(len(ds)):

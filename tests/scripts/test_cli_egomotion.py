@@ -46,6 +46,7 @@ def test_rotation_solve_and_evaluate(sim, tmp_path, capsys):
     ok = np.array(res.status) == "ok"
     assert m["rotation"]["n_windows"] == ok.sum() >= len(res) - 1
     assert m["rotation"]["arre_rad"] < 0.005
+    assert f"rotation: ARRE {m['rotation']['arre_rad']:.5f} rad (angle norm) over {ok.sum()} windows" in stdout
 
 
 def test_egomotion_and_stereo_write_velocities_and_depth(sim, tmp_path, capsys):
@@ -57,7 +58,8 @@ def test_egomotion_and_stereo_write_velocities_and_depth(sim, tmp_path, capsys):
     ok = np.array(res.status) == "ok"
     assert ok.any()
     np.testing.assert_allclose(np.linalg.norm(res.extras["linear_velocity"][ok], axis=1), 1.0)
-    assert "relative_inverse_depth" in res.extras and "inverse_depth" not in res.extras
+    assert "inverse_depth" in res.extras and "relative_inverse_depth" not in res.extras
+    assert res.attrs["inverse_depth_unit"].startswith("relative")
     # the plane sweep's start instead, recorded in the file's solver settings
     sweep = tmp_path / "sweep.h5"
     rc, _, err = cli(capsys, "solve", sim["data"], "--out", sweep, "--method", "egomotion", "--calib",
