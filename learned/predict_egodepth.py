@@ -68,6 +68,7 @@ def _rectification(ckpt: dict, calib, rectify: bool | None, size: tuple[int, int
     from cmax.rectified import RawGrid
     from eval.calibration import CalibrationError, calibration_maps, find_camchain, rectify_events
 
+    asked = rectify is not None
     if rectify is None:
         rectify = bool(ckpt["config"].get("rectify", False))
     if not rectify:
@@ -78,7 +79,8 @@ def _rectification(ckpt: dict, calib, rectify: bool | None, size: tuple[int, int
             raise CalibrationError("the checkpoint names no calibration")
         maps = calibration_maps(find_camchain(source), need_right=False, sensor_size=size)
     except CalibrationError as exc:
-        raise ValueError(f"rectifying the events (the checkpoint was trained with rectify = true) needs the "
+        why = "--rectify was given" if asked else "the checkpoint was trained with rectify = true"
+        raise ValueError(f"rectifying the events ({why}) needs the "
                          f"calibration folder's maps, of the events' size: {exc}; pass --calib with the "
                          "folder") from exc
     return RawGrid(maps.left_x, maps.left_y), partial(rectify_events, map_x=maps.left_x, map_y=maps.left_y)

@@ -71,6 +71,7 @@ import json
 import math
 import os
 import random
+import signal
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -116,10 +117,15 @@ CHECKPOINT_FORMAT = "cmax-flownet-checkpoint-v1"
 CHECKPOINT_NAME = "checkpoint.pt"
 METRICS_NAME = "metrics.csv"
 
-# Config fields that may change between a run and its resumption (they do not change the loss curve;
-# init_checkpoint only starts a fresh run: a resumed one loads its own checkpoint).
+# Config fields that may change between a run and its resumption: they do not change what is trained
+# (num_workers not even a digit; threads and device change the order of torch's floating-point sums,
+# so the continued curve then differs from an uninterrupted run in its last digits; init_checkpoint only
+# starts a fresh run: a resumed one loads its own checkpoint).
 _RESUMABLE_CHANGES = ("steps", "checkpoint_every", "num_workers", "device", "threads", "val_data", "val_gt", "val_dt",
                       "val_num_events", "val_region", "init_checkpoint")
+# Config fields holding file paths: compared on resume as the files they name (a relative path given
+# again as absolute, or with a trailing slash, is the same file)
+_PATH_FIELDS = ("calib", "teacher_files", "val_data", "val_gt", "init_checkpoint")
 VALIDATION_NAME = "validation.csv"
 
 
@@ -388,15 +394,26 @@ def _set_rng_states(states: dict) -> None:
     torch.set_rng_state(states["torch"])
 
 
+def resolve_paths(value):
+    """A path field's value (a path, a list of them, or None) with every path made absolute."""
+    if value is None or value == "<missing>":
+        return value
+    if isinstance(value, (list, tuple)):
+        return [str(Path(v).resolve()) for v in value]
+    return str(Path(value).resolve())
+
+
 def _differences(old: dict, new: dict, defaults: dict | None = None) -> list[str]:
     """The settings that differ; a field missing from ``old`` (added after that run was started) counts
-    as its default from ``defaults``."""
+    as its default from ``defaults``; path fields are compared as the files they name."""
     defaults = defaults or {}
     out = []
     for key in sorted(set(old) | set(new)):
         if key in _RESUMABLE_CHANGES:
             continue
         a, b = old.get(key, defaults.get(key, "<missing>")), new.get(key, "<missing>")
+        if key in _PATH_FIELDS and resolve_paths(a) == resolve_paths(b):
+            continue
         if a != b:
             out.append(f"{key}: checkpoint {a!r}, now {b!r}")
     return out
@@ -415,8 +432,41 @@ def _read_metrics(path: Path, max_step: int) -> tuple[list[str] | None, list[lis
 
 
 def _save_checkpoint(path: Path, state: dict) -> None:
-    with atomic_path(path) as tmp:
-        torch.save(state, tmp)
+    # through a file handle: torch names the archive inside after a path, and the temporary one is random
+    with atomic_path(path) as tmp, tmp.open("wb") as fh:
+        torch.save(state, fh)
+
+
+def data_fingerprint(data_files) -> list[list]:
+    """``[[file name, size in bytes], ...]`` of the training data (None for a missing file): stored in the
+    checkpoints, so that a resume on other data is refused (:func:`check_resume`)."""
+    files = [data_files] if isinstance(data_files, (str, os.PathLike)) else list(data_files)
+    return [[Path(f).name, Path(f).stat().st_size if Path(f).is_file() else None] for f in files]
+
+
+def check_device(device: str) -> None:
+    """ValueError where the config's ``device`` cannot run here (CUDA on a torch or machine without it)."""
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as exc:
+        raise ValueError(f"device {device!r} is not a torch device ({exc})") from exc
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device {device!r}: this torch ({torch.__version__}) has no CUDA device here; "
+                         "use device = \"cpu\"")
+
+
+def _ignore_sigint(_worker_id: int) -> None:
+    """DataLoader worker start: Ctrl-C is the main process's to handle (it stops the workers itself),
+    so a worker does not die of it first and turn the interrupt into a worker failure."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def remove_stale_temporaries(run_dir: Path) -> None:
+    """Remove the temporary files a killed run left beside its checkpoint and logs (``.NAME.*.tmp`` of
+    :func:`cmax.atomic.make_temp`), before the next run writes its own."""
+    for name in (CHECKPOINT_NAME, METRICS_NAME, VALIDATION_NAME, "config.json"):
+        for stale in Path(run_dir).glob(f".{name}.*.tmp"):
+            stale.unlink(missing_ok=True)
 
 
 def train(config: TrainConfig, data_files: str | os.PathLike | Sequence[str | os.PathLike],
@@ -455,7 +505,8 @@ def train(config: TrainConfig, data_files: str | os.PathLike | Sequence[str | os
     rank, world = distributed_rank_world()
     if rank > 0:  # the other processes keep their own (identical) checkpoints and logs out of the way
         run_dir = run_dir / f"rank{rank}"
-    ckpt = check_resume(run_dir, resume, arch, config, CHECKPOINT_FORMAT)  # before touching the data
+    check_device(config.device)
+    ckpt = check_resume(run_dir, resume, arch, config, CHECKPOINT_FORMAT, data_files)  # before touching the data
     device = torch.device(config.device)
     dataset = EventWindowDataset(data_files, num_events=config.num_events, crop=config.crop,
                                  num_bins=config.num_bins, seed=config.seed, camera=config.camera,
@@ -483,7 +534,7 @@ def train(config: TrainConfig, data_files: str | os.PathLike | Sequence[str | os
             return _validate(config, run_dir, run_dir / CHECKPOINT_NAME, step)
 
     return run_training(config, run_dir, ckpt, model, dataset, collate_event_windows, step_terms,
-                        CHECKPOINT_FORMAT, arch, validate=validate, progress=progress)
+                        CHECKPOINT_FORMAT, arch, validate=validate, progress=progress, data_files=data_files)
 
 
 def distributed_rank_world() -> tuple[int, int]:
@@ -517,13 +568,16 @@ def tensorboard_writer(folder: Path):
     return SummaryWriter(log_dir=str(folder))
 
 
-def check_resume(run_dir: Path, resume: bool, arch: dict, config, checkpoint_format: str) -> dict | None:
-    """The checkpoint to resume from (None for a fresh run), checked against ``arch`` and ``config``
-    (a dataclass with ``to_dict``); shared by the trainers.
+def check_resume(run_dir: Path, resume: bool, arch: dict, config, checkpoint_format: str,
+                 data_files=None) -> dict | None:
+    """The checkpoint to resume from (None for a fresh run), checked against ``arch``, ``config`` (a
+    dataclass with ``to_dict``) and, where both it and the call have them, the training data
+    (:func:`data_fingerprint` of ``data_files``); shared by the trainers.
 
     Raises:
         FileExistsError: a fresh run in a folder that holds a checkpoint.
-        CheckpointError: resume without a checkpoint, or of another format / architecture / config.
+        CheckpointError: resume without a checkpoint, from a weights-only export, or of another format /
+            architecture / config / training data.
     """
     ckpt_path = Path(run_dir) / CHECKPOINT_NAME
     if ckpt_path.exists() and not resume:
@@ -534,6 +588,10 @@ def check_resume(run_dir: Path, resume: bool, arch: dict, config, checkpoint_for
     if not ckpt_path.exists():
         raise CheckpointError(f"cannot resume: {ckpt_path} does not exist (train without resume first)")
     ckpt = load_checkpoint(ckpt_path, checkpoint_format)
+    if ckpt.get("resumable") is False or "optimizer" not in ckpt:
+        raise CheckpointError(f"cannot resume: {ckpt_path} is a weights-only export (no optimiser state; "
+                              f"exported from {ckpt.get('exported_from', 'a training checkpoint')}); resume from "
+                              "the run's own checkpoint, or start a new run with it as init_checkpoint (--init)")
     if ckpt["arch"] != arch:
         raise CheckpointError(f"{ckpt_path}: the checkpoint is of another architecture {ckpt['arch']}, the "
                               f"config gives {arch}; use the run's own config or another run folder")
@@ -541,26 +599,37 @@ def check_resume(run_dir: Path, resume: bool, arch: dict, config, checkpoint_for
     if diffs:
         raise CheckpointError(f"{ckpt_path}: the checkpoint was trained with another config ("
                               + "; ".join(diffs) + "); resume with the run's own config")
+    if data_files is not None and ckpt.get("data_files") is not None:
+        now = data_fingerprint(data_files)
+        if now != ckpt["data_files"]:
+            def show(fp):
+                return ", ".join(f"{n} ({'missing' if b is None else f'{b} bytes'})" for n, b in fp)
+            raise CheckpointError(f"{ckpt_path}: the run was trained on other data ({show(ckpt['data_files'])}); "
+                                  f"now {show(now)}; resume with the run's own --data files, in the same order")
     return ckpt
 
 
 def run_training(config, run_dir: Path, ckpt: dict | None, model: torch.nn.Module, dataset, collate_fn,
                  step_terms, checkpoint_format: str, arch: dict, *, validate=None, progress: bool = True,
-                 extra_state: dict | None = None) -> dict:
+                 extra_state: dict | None = None, data_files=None) -> dict:
     """The training loop shared by the trainers: Adam with the step decay of ``config``, the seeded epoch
     order, atomic checkpoints (``checkpoint_format``) every ``config.checkpoint_every`` steps and at the
     end, ``metrics.csv`` (every term of ``step_terms(batch) -> {"loss": ..., term: ...}``), exact resume
     from ``ckpt`` (:func:`check_resume`), the non-finite stop, and optionally ``validate(step) -> row``
     after every checkpoint (``validation.csv``). ``dataset`` needs ``set_epoch`` and ``len``;
-    ``extra_state`` entries are stored in every checkpoint too. With ``config.threads`` torch runs on that
+    ``extra_state`` entries are stored in every checkpoint too, and ``data_files``' fingerprint
+    (:func:`data_fingerprint`, checked on resume). With ``config.threads`` torch runs on that
     many threads meanwhile (restored after). Returns the summary described in :func:`train`."""
     threads = getattr(config, "threads", None)
     before = torch.get_num_threads()
     if threads is not None:
         torch.set_num_threads(threads)
     try:
+        extra = dict(extra_state or {})
+        if data_files is not None:
+            extra["data_files"] = data_fingerprint(data_files)
         return _run_training(config, run_dir, ckpt, model, dataset, collate_fn, step_terms, checkpoint_format, arch,
-                             validate=validate, progress=progress, extra_state=extra_state)
+                             validate=validate, progress=progress, extra_state=extra)
     finally:
         if threads is not None:
             torch.set_num_threads(before)
@@ -595,6 +664,7 @@ def _run_training(config, run_dir: Path, ckpt: dict | None, model: torch.nn.Modu
         np.random.seed(config.seed)
         torch.manual_seed(config.seed)
     run_dir.mkdir(parents=True, exist_ok=True)
+    remove_stale_temporaries(run_dir)
     write_text_atomic(run_dir / "config.json", json.dumps(config.to_dict(), indent=2, sort_keys=True) + "\n")
 
     loss_keys: list[str] | None = None
@@ -660,6 +730,7 @@ def _run_training(config, run_dir: Path, ckpt: dict | None, model: torch.nn.Modu
                                     world)
             loader = DataLoader(dataset, batch_size=config.batch_size, sampler=sampler, drop_last=True,
                                 collate_fn=collate_fn, num_workers=config.num_workers,
+                                worker_init_fn=_ignore_sigint if config.num_workers > 0 else None,
                                 generator=torch.Generator().manual_seed(config.seed * 1_000_003 + epoch))
             for batch in loader:
                 if step >= config.steps:

@@ -101,6 +101,7 @@ from .stereo_dataset import StereoEventWindowDataset, collate_stereo_windows
 from .train import (
     CheckpointError,
     TrainConfig,
+    check_device,
     check_resume,
     load_checkpoint,
     model_from_checkpoint,
@@ -322,7 +323,8 @@ def train_egodepth(config: EgoDepthConfig, data_files: str | os.PathLike | Seque
                          "per data file (cmax train --teacher)")
     run_dir = Path(run_dir)
     arch = config.architecture()
-    ckpt = check_resume(run_dir, resume, arch, config, CHECKPOINT_FORMAT)
+    check_device(config.device)
+    ckpt = check_resume(run_dir, resume, arch, config, CHECKPOINT_FORMAT, data_files)
     left_cam, right_cam, camchain = load_stereo_cameras(config.calib)
     rectify = _rectifiers(camchain) if config.rectify else None
     device = torch.device(config.device)
@@ -351,7 +353,7 @@ def train_egodepth(config: EgoDepthConfig, data_files: str | os.PathLike | Seque
 
     cameras = {"left": _camera_dict(left_cam), "right": _camera_dict(right_cam), "calib": str(camchain.resolve())}
     return run_training(config, run_dir, ckpt, model, dataset, collate_stereo_windows, step_terms, CHECKPOINT_FORMAT,
-                        arch, progress=progress, extra_state={"cameras": cameras})
+                        arch, progress=progress, extra_state={"cameras": cameras}, data_files=data_files)
 
 
 def _initialise(model: EgoDepthNet, config: EgoDepthConfig, arch: dict, fresh: bool) -> None:

@@ -659,19 +659,24 @@ def _add_train(p: argparse.ArgumentParser) -> None:
 def _run_train(args) -> int:
     import json
 
-    from learned.train import CheckpointError, TrainConfig, TrainingError, train
+    from learned.train import CHECKPOINT_NAME, CheckpointError, TrainConfig, TrainingError, load_checkpoint, train
 
     if args.steps is not None and args.steps < 1:
         raise CliError(f"--steps must be >= 1, got {args.steps}")
+    if args.export is not None and Path(args.export).resolve() == (Path(args.out) / CHECKPOINT_NAME).resolve():
+        raise CliError(f"--export must not be the run's own checkpoint ({Path(args.out) / CHECKPOINT_NAME}): the "
+                       "weights-only copy cannot be resumed")
     if args.model == "flow" and (args.calib is not None or args.init is not None):
         raise CliError(("--calib" if args.calib is not None else "--init") + " applies to --model egodepth")
     try:
         if args.model == "egodepth":
-            from learned.train_egodepth import EgoDepthConfig, train_egodepth
+            from learned.train_egodepth import EgoDepthConfig, load_egodepth_checkpoint, train_egodepth
 
-            config_cls, run = EgoDepthConfig, train_egodepth
+            config_cls, run, load = EgoDepthConfig, train_egodepth, load_egodepth_checkpoint
         else:
-            config_cls, run = TrainConfig, train
+            config_cls, run, load = TrainConfig, train, load_checkpoint
+        if args.resume and (Path(args.out) / CHECKPOINT_NAME).is_file():
+            load(Path(args.out) / CHECKPOINT_NAME)  # the other network's run is named as such (use --model ...)
         saved = Path(args.out) / "config.json"
         if args.config is not None:
             config = config_cls.from_toml(args.config)
@@ -681,18 +686,20 @@ def _run_train(args) -> int:
             config = config_cls()
         if args.steps is not None:
             config = dataclasses.replace(config, steps=int(args.steps))
+        # file paths are stored absolute: a run resumes from any folder
         if args.calib is not None:
-            config = dataclasses.replace(config, calib=str(args.calib))
+            config = dataclasses.replace(config, calib=str(Path(args.calib).resolve()))
         if args.val is not None:
-            config = dataclasses.replace(config, val_data=str(args.val[0]), val_gt=str(args.val[1]))
+            config = dataclasses.replace(config, val_data=str(Path(args.val[0]).resolve()),
+                                         val_gt=str(Path(args.val[1]).resolve()))
         if args.threads is not None:
             config = dataclasses.replace(config, threads=int(args.threads))
         if args.init is not None:
-            config = dataclasses.replace(config, init_checkpoint=str(args.init))
+            config = dataclasses.replace(config, init_checkpoint=str(Path(args.init).resolve()))
         if args.teacher is not None:
             if len(args.teacher) != len(args.data):
                 raise CliError(f"--teacher needs one file per --data file ({len(args.data)}), got {len(args.teacher)}")
-            config = dataclasses.replace(config, teacher_files=tuple(str(t) for t in args.teacher))
+            config = dataclasses.replace(config, teacher_files=tuple(str(Path(t).resolve()) for t in args.teacher))
             weights = [n for n in ("teacher_weight", "pose_teacher_weight") if hasattr(config, n)]
             if not any(getattr(config, n) > 0 for n in weights):
                 raise CliError(f"--teacher is given but the config's {' and '.join(weights)} "
@@ -756,6 +763,9 @@ def _run_predict(args) -> int:
         raise CliError("--model egodepth predicts for the left camera (the stereo reference)")
     if Path(args.out).resolve() in (Path(args.data).resolve(), Path(args.checkpoint).resolve()):
         raise CliError("--out must not be the --data file or the checkpoint")
+    if Path(args.out).is_dir():
+        raise CliError(f"--out {args.out} is a folder; name the result file to write (e.g. "
+                       f"{Path(args.out) / 'pred.h5'})")
     _refuse_existing([args.out], args.overwrite, "predict")
     try:
         if args.model == "egodepth":
@@ -944,6 +954,17 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: what an interrupted command leaves, by command
+_INTERRUPTED = {
+    "solve": "finished windows are kept, run again with --resume to continue",
+    "evaluate": "finished windows are kept, run again with --resume to continue",
+    "train": "the run's last checkpoint is kept (written every checkpoint_every steps; later steps are lost), "
+             "run again with --resume to continue from it",
+    "demo": "finished steps are kept (the simulated sequences are cached; results are redone)",
+    None: "nothing was written (the output is written whole, at the end)",
+}
+
+
 def _format_warning(message, category, filename, lineno, line=None) -> str:
     """A warning as the command line prints it: ``cmax: warning: ...`` on one line, without the source
     file and line of the code that raised it."""
@@ -974,8 +995,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"cmax: error: {message}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("cmax: interrupted; finished windows are kept, run again with --resume to continue",
-              file=sys.stderr)
+        print(f"cmax: interrupted; {_INTERRUPTED.get(args.command, _INTERRUPTED[None])}", file=sys.stderr)
         return 130
     finally:
         warnings.formatwarning = default_format

@@ -176,5 +176,7 @@ def test_rectified_prediction_returns_raw_grid_outputs(trained, tmp_path):
     nomaps = tmp_path / "nomaps"
     nomaps.mkdir()
     shutil.copy(next(calib.glob("camchain*.yaml")), nomaps)
-    with pytest.raises(ValueError, match="needs the calibration folder's maps"):
+    # (the checkpoint was trained with rectify = false: the message names the option that asked for it)
+    with pytest.raises(ValueError, match=r"rectifying the events \(--rectify was given\) needs the calibration "
+                                         "folder's maps"):
         predict_egodepth(ckpt, data, 1, tmp_path / "x.h5", progress=False, rectify=True, calib=nomaps)

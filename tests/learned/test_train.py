@@ -115,6 +115,56 @@ def test_refuses_other_architecture_config_and_overwrite(straight, sim_file):
     assert len(_rows(run / "metrics.csv")) == 7
 
 
+def test_same_seed_same_checkpoint_bytes(straight, sim_file, tmp_path):
+    """Two runs with one seed write byte-identical checkpoints (the archive inside is not named after the
+    random temporary file), so a file hash shows reproducibility."""
+    _, run = straight
+    train(CFG, sim_file, tmp_path, progress=False)
+    assert (tmp_path / "checkpoint.pt").read_bytes() == (run / "checkpoint.pt").read_bytes()
+
+
+def test_resume_refuses_other_data_and_exports_and_takes_paths_as_files(straight, sim_file, tmp_path, monkeypatch):
+    _, run = straight
+    copy = tmp_path / "run"
+    shutil.copytree(run, copy)
+    assert load_checkpoint(copy / "checkpoint.pt")["data_files"] == [[sim_file.name, sim_file.stat().st_size]]
+    other = tmp_path / "other_data.hdf5"
+    shutil.copyfile(sim_file, other)
+    with pytest.raises(CheckpointError, match=r"trained on other data \(sim_indoor_flying_s0_data.hdf5 "
+                                              r"\(\d+ bytes\)\); now other_data.hdf5"):
+        train(dataclasses.replace(CFG, steps=7), other, copy, resume=True, progress=False)
+    # a path field given relative at the start and absolute (or with a trailing slash) now is the same file
+    monkeypatch.chdir(tmp_path)
+    rel = dataclasses.replace(CFG, teacher_files=("t.h5",))
+    assert train_mod._differences(rel.to_dict(), dataclasses.replace(rel, teacher_files=(str(tmp_path / "t.h5"),))
+                                  .to_dict()) == []
+    assert train_mod._differences({"calib": "c"}, {"calib": "c/"}) == []
+    assert train_mod._differences({"calib": "c"}, {"calib": "d"}) == ["calib: checkpoint 'c', now 'd'"]
+    # a weights-only export in the run folder cannot be resumed: said so, no traceback
+    exported = train_mod.export_checkpoint(copy / "checkpoint.pt", tmp_path / "slim.pt")
+    shutil.copyfile(exported, copy / "checkpoint.pt")
+    with pytest.raises(CheckpointError, match="weights-only export"):
+        train(dataclasses.replace(CFG, steps=7), sim_file, copy, resume=True, progress=False)
+
+
+def test_stale_temporaries_are_removed_and_cuda_needs_a_device(straight, sim_file, tmp_path):
+    _, run = straight
+    copy = tmp_path / "run"
+    shutil.copytree(run, copy)
+    stale = [copy / ".checkpoint.pt.abc123.tmp", copy / ".metrics.csv.x.tmp"]
+    for path in stale:
+        path.write_bytes(b"left by a kill")
+    keep = copy / ".other.tmp"
+    keep.write_bytes(b"not ours")
+    train(dataclasses.replace(CFG, steps=7), sim_file, copy, resume=True, progress=False)
+    assert not any(p.exists() for p in stale) and keep.exists()
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="device 'cuda'.*no CUDA device here"):
+            train(dataclasses.replace(CFG, device="cuda"), sim_file, tmp_path / "c", progress=False)
+    with pytest.raises(ValueError, match="not a torch device"):
+        train(dataclasses.replace(CFG, device="gpu7"), sim_file, tmp_path / "g", progress=False)
+
+
 def test_resume_without_checkpoint_and_bad_files(sim_file, tmp_path):
     with pytest.raises(CheckpointError, match="does not exist"):
         train(CFG, sim_file, tmp_path / "empty", resume=True, progress=False)
@@ -158,8 +208,7 @@ def test_torn_metrics_row_and_disk_full_keep_the_run_consistent(straight, sim_fi
     assert _rows(copy / "metrics.csv") == _rows(run / "metrics.csv")
 
     def disk_full(obj, f, *args, **kwargs):
-        with open(f, "wb") as fh:
-            fh.write(b"partial")
+        f.write(b"partial")
         raise OSError(28, "No space left on device")
 
     monkeypatch.setattr(train_mod.torch, "save", disk_full)

@@ -43,6 +43,16 @@ def test_train_resume_predict(sim, tmp_path, capsys):
     assert "steps 0 -> 2" in out and load_checkpoint(run / "checkpoint.pt")["step"] == 2
     rc, out, err = cli(capsys, "train", "--data", sim["data"], "--out", run, "--config", cfg, "--no-progress")
     assert rc == 2 and "already holds a checkpoint" in err and "--resume" in err
+    # the other network's resume is named as such (not the config.json fields it does not know)
+    rc, _, err = cli(capsys, "train", "--model", "egodepth", "--data", sim["data"], "--out", run, "--resume",
+                     "--no-progress")
+    assert rc == 2 and "it is a checkpoint of the flow-network (use --model flow)" in err
+    # the weights-only export must not replace the run's own (resumable) checkpoint
+    before = (run / "checkpoint.pt").read_bytes()
+    rc, _, err = cli(capsys, "train", "--data", sim["data"], "--out", run, "--resume", "--steps", 3,
+                     "--export", run / "checkpoint.pt", "--no-progress")
+    assert rc == 2 and "--export must not be the run's own checkpoint" in err
+    assert (run / "checkpoint.pt").read_bytes() == before
     # resume without --config: the run's own config.json, more steps
     rc, out, err = cli(capsys, "train", "--data", sim["data"], "--out", run, "--resume", "--steps", 3,
                        "--no-progress")
@@ -66,9 +76,28 @@ def test_train_resume_predict(sim, tmp_path, capsys):
                          "--out", out_arg, "--overwrite", "--no-progress")
         assert rc == 2 and "--out must not be the --data file or the checkpoint" in err
     rc, _, err = cli(capsys, "predict", "--checkpoint", run / "checkpoint.pt", "--data", sim["data"], "--dt", 1,
+                     "--out", tmp_path, "--overwrite", "--no-progress")
+    assert rc == 2 and "is a folder; name the result file" in err
+    rc, _, err = cli(capsys, "predict", "--checkpoint", run / "checkpoint.pt", "--data", sim["data"], "--dt", 1,
                      "--out", pred, "--overwrite", "--no-progress")
     assert rc == 0, err
     np.testing.assert_array_equal(read_result(pred).flow_px_per_s, r.flow_px_per_s)
+
+
+def test_interrupt_messages_say_what_each_command_keeps(sim, tmp_path, capsys, monkeypatch):
+    import learned.predict
+    import learned.train
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(learned.train, "train", interrupted)
+    monkeypatch.setattr(learned.predict, "predict", interrupted)
+    rc, _, err = cli(capsys, "train", "--data", sim["data"], "--out", tmp_path / "r", "--no-progress")
+    assert rc == 130 and "the run's last checkpoint is kept" in err and "--resume" in err
+    rc, _, err = cli(capsys, "predict", "--checkpoint", tmp_path / "c.pt", "--data", sim["data"], "--dt", 1,
+                     "--out", tmp_path / "p.h5", "--no-progress")
+    assert rc == 130 and "nothing was written" in err and "--resume" not in err
 
 
 def test_bad_input(sim, tmp_path, capsys):
