@@ -19,9 +19,12 @@ __all__ = ["add_variant_options", "sequence", "solve_and_evaluate", "variant"]
 
 
 def add_variant_options(p: argparse.ArgumentParser) -> None:
-    """The options that make a solver variant: ``--min-window-events``, ``--set`` and ``--tag``."""
+    """The options that make a solver variant: ``--min-window-events``, ``--smooth-velocity``, ``--set`` and
+    ``--tag``."""
     p.add_argument("--min-window-events", type=int, default=0, metavar="N",
                    help="cmax solve's --min-window-events (default 0: off)")
+    p.add_argument("--smooth-velocity", type=float, default=None, metavar="SIGMA_S",
+                   help="cmax solve's --smooth-velocity (egomotion methods; default off)")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", dest="settings",
                    help="cmax solve's --set (repeatable)")
     p.add_argument("--tag", default="", help="added to the result files' names (to keep variants apart)")
@@ -29,15 +32,20 @@ def add_variant_options(p: argparse.ArgumentParser) -> None:
 
 def variant(args) -> tuple[list, str]:
     """(the ``cmax solve`` arguments of :func:`add_variant_options`' options, the suffix of the result files'
-    names: ``_mweN`` with ``--min-window-events N``, then ``_TAG``); SystemExit naming a bad option."""
+    names: ``_mweN`` with ``--min-window-events N``, ``_svS`` with ``--smooth-velocity S``, then ``_TAG``);
+    SystemExit naming a bad option."""
     if args.min_window_events < 0:
         raise SystemExit(f"--min-window-events must be >= 0, got {args.min_window_events}")
     if args.tag and not re.fullmatch(r"[A-Za-z0-9_.-]+", args.tag):
         raise SystemExit(f"--tag must be letters, digits, '_', '.' or '-', got {args.tag!r}")
     solve_args = ["--min-window-events", args.min_window_events]
+    smooth = getattr(args, "smooth_velocity", None)
+    if smooth is not None:
+        solve_args += ["--smooth-velocity", smooth]
     for item in args.settings:
         solve_args += ["--set", item]
-    suffix = (f"_mwe{args.min_window_events}" if args.min_window_events else "") + (f"_{args.tag}" if args.tag else "")
+    suffix = ((f"_mwe{args.min_window_events}" if args.min_window_events else "")
+              + (f"_sv{smooth:g}" if smooth is not None else "") + (f"_{args.tag}" if args.tag else ""))
     return solve_args, suffix
 
 

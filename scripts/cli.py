@@ -129,6 +129,11 @@ def _add_solve(p: argparse.ArgumentParser) -> None:
                    help="egomotion methods: rectify the events with the calibration folder's maps "
                         "(<scene>_{left,right}_{x,y}_map.txt) before solving, the dense outputs returned on the "
                         "raw pixel grid (real cameras with lens distortion; the simulator's maps are the identity)")
+    p.add_argument("--smooth-velocity", type=float, default=None, metavar="SIGMA_S",
+                   help="egomotion / stereo-egomotion: replace each ok window's linear velocity by the Gaussian-"
+                        "weighted mean (sigma SIGMA_S seconds, e.g. 0.1) over the ok windows around it "
+                        "(cmax.velocity_smoothing; the solver's own kept as linear_velocity_per_window; the "
+                        "rotation, flow and depth are each window's own); default off")
     p.add_argument("--rigid-init", choices=RIGID_INITS, default=None,
                    help="start of the 6-DoF solve (egomotion methods): flow (default: a rigid fit to the "
                         "window's patch flow) or sweep (the rotation solve, then a plane sweep)")
@@ -322,6 +327,12 @@ def _check_solve_args(args) -> None:
         raise CliError("--calib applies to the egomotion methods (--method rotation|egomotion|stereo-egomotion)")
     if args.rigid_init is not None and args.method not in ("egomotion", "stereo-egomotion"):
         raise CliError("--rigid-init applies to --method egomotion|stereo-egomotion")
+    if args.smooth_velocity is not None:
+        if args.method not in ("egomotion", "stereo-egomotion"):
+            raise CliError("--smooth-velocity applies to --method egomotion|stereo-egomotion (the methods with a "
+                           "linear velocity)")
+        if not (math.isfinite(args.smooth_velocity) and args.smooth_velocity > 0):
+            raise CliError(f"--smooth-velocity must be a positive number of seconds, got {args.smooth_velocity}")
     if args.stereo_depth != "matching" and args.method != "stereo-egomotion":
         raise CliError("--stereo-depth applies to --method stereo-egomotion")
     for given, flag in ((args.stereo_right_weight is not None, "--stereo-right-weight"),
@@ -415,10 +426,16 @@ def _run_solve(args) -> int:
         method_attrs["flicker_filter"] = "detected" if args.flicker_hz is None else float(args.flicker_hz)
     attrs = {**method_attrs, "source_file": str(Path(args.events).resolve()), "min_events": min_events,
              "min_window_events": int(args.min_window_events), **input_attrs}
+    if args.smooth_velocity is not None:  # a setting of the run (resume compares it), applied once all are solved
+        attrs["velocity_smoothing_sigma_s"] = float(args.smooth_velocity)
     report = run_windows(solver, source, windows, args.out, jobs=args.jobs, resume=args.resume,
                          overwrite=args.overwrite, progress=not args.no_progress,
                          min_events=min_events, attrs=attrs,
                          min_window_events=int(args.min_window_events))
+    if args.smooth_velocity is not None:
+        from cmax.velocity_smoothing import smooth_result_velocities
+
+        smooth_result_velocities(report.path, args.smooth_velocity)
     result = read_result(report.path, load_flow=args.figure is not None)
     s = summarize(result)
     flagged = ", ".join(f"{k}: {v}" for k, v in sorted(s["status_counts"].items()))

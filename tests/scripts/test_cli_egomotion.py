@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from cmax.result_file import read_result
+from cmax.velocity_smoothing import smooth_velocities
 from eval.calibration import MVSEC_INDOOR_FLYING_STEREO, write_camchain
 from eval.simulator import simulate
 from scripts.cli import main
@@ -60,6 +61,24 @@ def test_egomotion_and_stereo_write_velocities_and_depth(sim, tmp_path, capsys):
     np.testing.assert_allclose(np.linalg.norm(res.extras["linear_velocity"][ok], axis=1), 1.0)
     assert "inverse_depth" in res.extras and "relative_inverse_depth" not in res.extras
     assert res.attrs["inverse_depth_unit"].startswith("relative")
+    # --smooth-velocity: the same solves, their velocities kept beside the smoothed ones (a resume of the
+    # finished run gives the same file)
+    smooth = tmp_path / "smooth.h5"
+    for again in ((), ("--resume",)):
+        rc, _, err = cli(capsys, "solve", sim["data"], "--out", smooth, "--method", "egomotion", "--calib",
+                         sim["camchain"], "--no-progress", "--frame-step", 6, "--smooth-velocity", 0.5, *again)
+        assert rc == 0, err
+        sm = read_result(smooth, load_flow=False)
+        np.testing.assert_array_equal(sm.extras["linear_velocity_per_window"], res.extras["linear_velocity"])
+        centres = 0.5 * (sm.t0_s + sm.t1_s)
+        np.testing.assert_allclose(sm.extras["linear_velocity"],
+                                   smooth_velocities(centres, res.extras["linear_velocity"], ok, 0.5, unit=True))
+        assert sm.attrs["velocity_smoothing_sigma_s"] == 0.5
+    for method, value, msg in (("rotation", 0.1, "applies to --method egomotion|stereo-egomotion"),
+                               ("egomotion", 0.0, "must be a positive number of seconds")):
+        rc, _, err = cli(capsys, "solve", sim["data"], "--out", tmp_path / "bad.h5", "--method", method, "--calib",
+                         sim["camchain"], "--no-progress", "--smooth-velocity", value)
+        assert rc == 2 and msg in err
     # the plane sweep's start instead, recorded in the file's solver settings
     sweep = tmp_path / "sweep.h5"
     rc, _, err = cli(capsys, "solve", sim["data"], "--out", sweep, "--method", "egomotion", "--calib",
