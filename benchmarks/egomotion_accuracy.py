@@ -4,12 +4,13 @@ Usage::
 
     python benchmarks/egomotion_accuracy.py [--method egomotion] [--seeds 1 2] [--out DIR] [--duration 2]
         [--cases indoor_flying:4 indoor_flying:1 outdoor_driving:4 outdoor_driving:1]
-        [--set FIELD=VALUE ...] [--min-window-events N] [--tag TAG]
+        [--set FIELD=VALUE ...] [--min-window-events N] [--smooth-velocity SIGMA_S] [--tag TAG]
 
 For each seed and case ``SCENE:DT`` it simulates ``SCENE`` (``cmax simulate``, both cameras, full DAVIS 346
 resolution, ``--duration`` s; reused when ``DIR`` already holds it, under the names that
 ``stereo_depth.py`` uses too), solves every 4th window of ``DT`` frames with ``cmax solve --method M``
-(``--set`` and ``--min-window-events`` passed on), scores it with ``cmax evaluate --all-windows``, and
+(``--set``, ``--min-window-events`` and ``--smooth-velocity`` passed on), scores it with ``cmax evaluate
+--all-windows``, and
 prints one row per case: windows ``ok``, ARPE (deg), ARRE (rad), flow AEE (px; ``nan`` where every
 window was flagged, so that none could be scored) and the solve's seconds per window (wall time, for
 scale only: an accuracy tool, not a speed benchmark); then the mean of each column per seed and over
@@ -64,6 +65,8 @@ def main(argv=None) -> int:
     p.add_argument("--duration", type=float, default=2.0)
     add_variant_options(p)
     args = p.parse_args(argv)
+    if args.smooth_velocity is not None and args.method == "rotation":
+        raise SystemExit("--smooth-velocity applies to --method egomotion|stereo-egomotion (no linear velocity)")
     extra, tag = variant(args)
     cases = []
     for case in args.cases:

@@ -4,7 +4,8 @@ Usage::
 
     python benchmarks/stereo_depth.py [--out DIR] [--duration 2] [--seed 1]
                                       [--cases indoor_flying:4 indoor_flying:1 outdoor_driving:1]
-                                      [--min-window-events N] [--methods matching scale]
+                                      [--min-window-events N] [--smooth-velocity SIGMA_S]
+                                      [--methods matching scale]
                                       [--set FIELD=VALUE ...] [--tag TAG]
 
 For each case ``SCENE:DT`` it simulates ``SCENE`` (``cmax simulate``, both cameras, full DAVIS 346

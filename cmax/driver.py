@@ -128,6 +128,11 @@ class InMemorySource:
         return self._events.slice_index(i0, i1)
 
 
+POST_PROCESSING_KEY = "post_processing"
+"""Result-file attribute (a dict) of what was done to a finished result file after the solve (e.g.
+:func:`cmax.velocity_smoothing.smooth_result_velocities`); a resume does not compare it."""
+
+
 def windows_by_time(events: Events, window_s: float) -> list[Window]:
     """Consecutive windows ``[t_first + k w, t_first + (k+1) w)`` covering all events (w = window_s)."""
     spans = events.windows_by_time(window_s)
@@ -455,11 +460,13 @@ def run_windows(solver: Callable, source: EventSource, windows, out: str | os.Pa
             raise DriverError(f"{out} exists; use resume to reuse it or overwrite to replace it "
                               "(`cmax solve --resume` / `--overwrite`)")
         try:
-            done = read_result(out, load_flow=False)
+            done = read_result(out, load_flow=False, extras=())
         except ResultFileError as exc:
             raise DriverError(f"{out} exists but cannot be read ({exc}); use overwrite "
                               "(`cmax solve --overwrite`)") from exc
-        old = {"attrs": done.attrs, "sensor_size": list(done.sensor_size),
+        # (what was done to the finished file afterwards, e.g. cmax solve --smooth-velocity, is no setting)
+        old = {"attrs": {k: v for k, v in done.attrs.items() if k != POST_PROCESSING_KEY},
+               "sensor_size": list(done.sensor_size),
                "windows": [[a, b] for a, b in zip(done.t0_s.tolist(), done.t1_s.tolist(), strict=True)]}
         new = {"attrs": attrs, "sensor_size": list(sensor_size),
                "windows": [[w.t0_s, w.t1_s] for w in windows]}

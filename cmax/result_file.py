@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -79,8 +80,11 @@ RELATIVE_INVERSE_DEPTH_UNIT = "relative: 1 / (distance per second) at |v| = 1 (m
 
 def inverse_depth_is_metric(attrs: dict) -> bool:
     """Whether a result file's ``inverse_depth`` is metric (1/m): its ``inverse_depth_unit`` attribute says
-    so, or there is none (a file written by hand, or by the stereo solver before the attribute)."""
-    return attrs.get("inverse_depth_unit", METRIC_INVERSE_DEPTH_UNIT) == METRIC_INVERSE_DEPTH_UNIT
+    so; without one (a file written by hand, or by the stereo solver before the attribute), unless its
+    ``method`` is the monocular ``egomotion`` or its ``linear_velocity_unit`` a unit vector."""
+    if "inverse_depth_unit" in attrs:
+        return attrs["inverse_depth_unit"] == METRIC_INVERSE_DEPTH_UNIT
+    return attrs.get("method") != "egomotion" and not str(attrs.get("linear_velocity_unit", "")).startswith("unit")
 
 
 class ResultFileError(ValueError):
@@ -325,12 +329,13 @@ def _open(path: Path) -> h5py.File:
         raise ResultFileError(f"{path}: cannot open as HDF5 (not HDF5, or truncated): {exc}") from exc
 
 
-def read_result(path: str | os.PathLike, load_flow: bool = True) -> SolveResult:
+def read_result(path: str | os.PathLike, load_flow: bool = True, extras=None) -> SolveResult:
     """Read and check a result file.
 
     Args:
         load_flow: also read ``flow_px_per_s`` (K, 2, H, W) into memory (else it is None; see
             :func:`read_window_flow`).
+        extras: names of the extra arrays to read (those the file has); default None: all of them.
 
     Raises:
         ResultFileError: not a readable HDF5 file, a missing key, or arrays whose first dimension is not
@@ -365,9 +370,12 @@ def read_result(path: str | os.PathLike, load_flow: bool = True) -> SolveResult:
             status = tuple(str(s) for s in f["status"].asstr()[()]) if k else ()
             attrs = json.loads(f.attrs["attrs_json"]) if "attrs_json" in f.attrs else {
                 key: (v.tolist() if isinstance(v, np.ndarray) else v) for key, v in f.attrs.items()}
+            wanted = None if extras is None else set(extras)
             extras = {}
             for name, obj in f.items():
                 if name in _RESERVED or not isinstance(obj, h5py.Dataset):
+                    continue
+                if wanted is not None and name not in wanted:
                     continue
                 if obj.ndim < 1 or obj.shape[0] != k:
                     raise ResultFileError(f"{path}: extra array {name} has shape {obj.shape}, expected "
@@ -384,6 +392,48 @@ def read_result(path: str | os.PathLike, load_flow: bool = True) -> SolveResult:
                 cols["event_i0"], cols["event_i1"], extras, attrs)
     except OSError as exc:
         raise ResultFileError(f"{path}: cannot read (truncated or corrupt): {exc}") from exc
+
+
+def update_result(path: str | os.PathLike, extras: dict | None = None, attrs: dict | None = None) -> Path:
+    """Replace or add per-window extra arrays (``{name: (K, ...) array}``) and settings (merged into the
+    file's ``attrs_json`` and flat attributes) of the result file ``path`` without reading its flow: a
+    copy of the file is changed and moved into place (atomic). ResultFileError naming the file and key
+    for a reserved name or an array of another K."""
+    path = Path(path)
+    _open(path).close()
+    tmp = make_temp(path)
+    try:
+        shutil.copyfile(path, tmp)
+        with h5py.File(tmp, "r+") as f:
+            k = int(f["t0_s"].shape[0])
+            keys = set(json.loads(f.attrs["extra_keys"])) if "extra_keys" in f.attrs else set()
+            for name, value in (extras or {}).items():
+                value = np.asarray(value)
+                if name in _RESERVED or "/" in name or not name:
+                    raise ResultFileError(f"{path}: extra array name {name!r} is reserved or invalid")
+                if value.ndim < 1 or value.shape[0] != k:
+                    raise ResultFileError(f"{path}: extra array {name} has shape {value.shape}, expected first "
+                                          f"dimension {k}")
+                if name in f:
+                    del f[name]
+                f.create_dataset(name, data=value)
+                keys.add(name)
+            f.attrs["extra_keys"] = json.dumps(sorted(keys))
+            if attrs:
+                new = to_jsonable(dict(attrs))
+                old = json.loads(f.attrs["attrs_json"]) if "attrs_json" in f.attrs else {}
+                f.attrs["attrs_json"] = json.dumps({**old, **new}, sort_keys=True)
+                flat: dict = {}
+                _flatten("", new, flat)
+                for key, value in flat.items():
+                    if key in ("format", "format_version", "attrs_json", "extra_keys"):
+                        raise ResultFileError(f"attribute name {key!r} is reserved")
+                    f.attrs[key] = value
+        commit_temp(tmp, path)
+    except BaseException:
+        discard_temp(tmp)
+        raise
+    return path
 
 
 def read_window_flow(path: str | os.PathLike, k: int) -> np.ndarray:

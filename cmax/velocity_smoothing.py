@@ -15,18 +15,19 @@ window's own solve).
 
 :func:`smooth_result_velocities` applies it to a result file (``cmax solve --smooth-velocity SIGMA``):
 ``linear_velocity`` becomes the smoothed one, and the solver's own per-window velocities are kept as
-``linear_velocity_per_window`` (a second call smooths those again, not the smoothed ones).
+``linear_velocity_per_window`` (a second call smooths those again, not the smoothed ones), and the
+sigma in the attribute ``post_processing``, which a ``--resume`` of the run does not compare.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import os
 from pathlib import Path
 
 import numpy as np
 
-from .result_file import read_result, write_result
+from .driver import POST_PROCESSING_KEY
+from .result_file import read_result, update_result
 
 __all__ = ["RAW_KEY", "smooth_result_velocities", "smooth_velocities"]
 
@@ -61,22 +62,24 @@ def smooth_velocities(t_s, velocity, ok, sigma_s: float, *, unit: bool = False) 
 
 
 def smooth_result_velocities(path: str | os.PathLike, sigma_s: float, *, unit: bool | None = None) -> Path:
-    """Smooth the ``linear_velocity`` of the result file ``path`` in place (atomically; module docstring).
+    """Smooth the ``linear_velocity`` of the result file ``path`` in place (atomically, without reading its
+    flow or depth: :func:`cmax.result_file.update_result`; module docstring).
 
     The windows' centres are ``(t0_s + t1_s) / 2``; ``unit`` (default: from the file's
     ``linear_velocity_unit`` attribute, a monocular "unit vector") renormalises. The sigma is recorded in
-    the attribute ``velocity_smoothing_sigma_s``. Raises ValueError for a file without
-    ``linear_velocity`` (the rotation and patch methods)."""
+    the attribute ``post_processing`` (``{"velocity_smoothing_sigma_s": sigma}``) once applied. Raises
+    ValueError for a file without ``linear_velocity`` (the rotation and patch methods, or a run in which
+    no window was solved)."""
     path = Path(path)
-    result = read_result(path)
-    extras = dict(result.extras)
-    raw = extras.get(RAW_KEY, extras.get("linear_velocity"))
+    result = read_result(path, load_flow=False, extras=("linear_velocity", RAW_KEY))
+    raw = result.extras.get(RAW_KEY, result.extras.get("linear_velocity"))
     if raw is None:
-        raise ValueError(f"{path}: no linear_velocity to smooth (an egomotion / stereo-egomotion result has one)")
+        raise ValueError(f"{path}: no linear_velocity to smooth (the rotation and patch methods have none, and "
+                         "an egomotion run has none where no window was solved)")
     if unit is None:
         unit = str(result.attrs.get("linear_velocity_unit", "")).startswith("unit vector")
     t_mid = 0.5 * (np.asarray(result.t0_s) + np.asarray(result.t1_s))
-    extras[RAW_KEY] = np.asarray(raw, dtype=np.float64)
-    extras["linear_velocity"] = smooth_velocities(t_mid, raw, result.ok, sigma_s, unit=unit)
-    attrs = {**result.attrs, "velocity_smoothing_sigma_s": float(sigma_s)}
-    return write_result(path, dataclasses.replace(result, extras=extras, attrs=attrs))
+    smoothed = smooth_velocities(t_mid, raw, result.ok, sigma_s, unit=unit)
+    post = {**result.attrs.get(POST_PROCESSING_KEY, {}), "velocity_smoothing_sigma_s": float(sigma_s)}
+    return update_result(path, {RAW_KEY: np.asarray(raw, dtype=np.float64), "linear_velocity": smoothed},
+                         {POST_PROCESSING_KEY: post})

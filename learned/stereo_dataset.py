@@ -153,7 +153,8 @@ def _check_teacher_depth(tpath: Path, data_path: Path,
         raise ValueError(f"StereoEventWindowDataset: teacher file {tpath}: {exc}") from exc
     extras = r.extras
     if "inverse_depth" not in extras or not inverse_depth_is_metric(r.attrs):
-        found = (" (it holds the monocular relative_inverse_depth: a stereo solve that solved no window)"
+        found = (" (it holds only the monocular relative_inverse_depth: a monocular solve of an earlier version, "
+                 "or a stereo solve that solved no window)"
                  if "relative_inverse_depth" in extras else
                  f" (its inverse_depth is {r.attrs.get('inverse_depth_unit')!r}: a monocular solve)"
                  if "inverse_depth" in extras else "")

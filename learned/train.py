@@ -125,7 +125,7 @@ _RESUMABLE_CHANGES = ("steps", "checkpoint_every", "num_workers", "device", "thr
                       "val_num_events", "val_region", "init_checkpoint")
 # Config fields holding file paths: compared on resume as the files they name (a relative path given
 # again as absolute, or with a trailing slash, is the same file)
-_PATH_FIELDS = ("calib", "teacher_files", "val_data", "val_gt", "init_checkpoint")
+PATH_FIELDS = ("calib", "teacher_files", "val_data", "val_gt", "init_checkpoint")
 VALIDATION_NAME = "validation.csv"
 
 
@@ -412,7 +412,7 @@ def _differences(old: dict, new: dict, defaults: dict | None = None) -> list[str
         if key in _RESUMABLE_CHANGES:
             continue
         a, b = old.get(key, defaults.get(key, "<missing>")), new.get(key, "<missing>")
-        if key in _PATH_FIELDS and resolve_paths(a) == resolve_paths(b):
+        if key in PATH_FIELDS and resolve_paths(a) == resolve_paths(b):
             continue
         if a != b:
             out.append(f"{key}: checkpoint {a!r}, now {b!r}")
@@ -589,9 +589,11 @@ def check_resume(run_dir: Path, resume: bool, arch: dict, config, checkpoint_for
         raise CheckpointError(f"cannot resume: {ckpt_path} does not exist (train without resume first)")
     ckpt = load_checkpoint(ckpt_path, checkpoint_format)
     if ckpt.get("resumable") is False or "optimizer" not in ckpt:
+        init = (", or start a new run with it as init_checkpoint (--init)" if "init_checkpoint" in ckpt["config"]
+                else "")
         raise CheckpointError(f"cannot resume: {ckpt_path} is a weights-only export (no optimiser state; "
                               f"exported from {ckpt.get('exported_from', 'a training checkpoint')}); resume from "
-                              "the run's own checkpoint, or start a new run with it as init_checkpoint (--init)")
+                              f"the run's own checkpoint{init}")
     if ckpt["arch"] != arch:
         raise CheckpointError(f"{ckpt_path}: the checkpoint is of another architecture {ckpt['arch']}, the "
                               f"config gives {arch}; use the run's own config or another run folder")

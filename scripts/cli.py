@@ -427,7 +427,7 @@ def _run_solve(args) -> int:
     attrs = {**method_attrs, "source_file": str(Path(args.events).resolve()), "min_events": min_events,
              "min_window_events": int(args.min_window_events), **input_attrs}
     if args.smooth_velocity is not None:  # a setting of the run (resume compares it), applied once all are solved
-        attrs["velocity_smoothing_sigma_s"] = float(args.smooth_velocity)
+        attrs["smooth_velocity_requested_s"] = float(args.smooth_velocity)
     report = run_windows(solver, source, windows, args.out, jobs=args.jobs, resume=args.resume,
                          overwrite=args.overwrite, progress=not args.no_progress,
                          min_events=min_events, attrs=attrs,
@@ -435,7 +435,10 @@ def _run_solve(args) -> int:
     if args.smooth_velocity is not None:
         from cmax.velocity_smoothing import smooth_result_velocities
 
-        smooth_result_velocities(report.path, args.smooth_velocity)
+        if "linear_velocity" in read_result(report.path, load_flow=False, extras=("linear_velocity",)).extras:
+            smooth_result_velocities(report.path, args.smooth_velocity)
+        else:
+            print("cmax: note: no window has a linear velocity (none was solved): nothing to smooth", file=sys.stderr)
     result = read_result(report.path, load_flow=args.figure is not None)
     s = summarize(result)
     flagged = ", ".join(f"{k}: {v}" for k, v in sorted(s["status_counts"].items()))
@@ -676,7 +679,16 @@ def _add_train(p: argparse.ArgumentParser) -> None:
 def _run_train(args) -> int:
     import json
 
-    from learned.train import CHECKPOINT_NAME, CheckpointError, TrainConfig, TrainingError, load_checkpoint, train
+    from learned.train import (
+        CHECKPOINT_NAME,
+        PATH_FIELDS,
+        CheckpointError,
+        TrainConfig,
+        TrainingError,
+        load_checkpoint,
+        resolve_paths,
+        train,
+    )
 
     if args.steps is not None and args.steps < 1:
         raise CliError(f"--steps must be >= 1, got {args.steps}")
@@ -722,6 +734,13 @@ def _run_train(args) -> int:
                 raise CliError(f"--teacher is given but the config's {' and '.join(weights)} "
                                f"{'is' if len(weights) == 1 else 'are'} 0, so the files would not be used; "
                                "set a weight > 0 in the --config TOML (e.g. teacher_weight = 1.0)")
+        # every file path of the config stored absolute (the CLI's, a --config TOML's relative to the
+        # working directory): a run resumes from any folder
+        for name in PATH_FIELDS:
+            value = getattr(config, name, None)
+            if value is not None:
+                config = dataclasses.replace(config, **{name: resolve_paths(value) if isinstance(value, str)
+                                                        else tuple(resolve_paths(value))})
         if args.model == "flow":
             from learned.train import init_distributed_from_env
 
@@ -977,9 +996,18 @@ _INTERRUPTED = {
     "evaluate": "finished windows are kept, run again with --resume to continue",
     "train": "the run's last checkpoint is kept (written every checkpoint_every steps; later steps are lost), "
              "run again with --resume to continue from it",
-    "demo": "finished steps are kept (the simulated sequences are cached; results are redone)",
+    "demo": "the simulated sequences finished so far are cached; a rerun redoes the results",
+    "simulate": "the sequence may be partly written: run again with --overwrite",
     None: "nothing was written (the output is written whole, at the end)",
 }
+
+
+def _interrupted(args) -> str:
+    """What the interrupted command left (:data:`_INTERRUPTED`; a run stopped before its first checkpoint
+    has none to resume)."""
+    if args.command == "train" and not (Path(args.out) / "checkpoint.pt").is_file():
+        return "no checkpoint was written yet: run again without --resume"
+    return _INTERRUPTED.get(args.command, _INTERRUPTED[None])
 
 
 def _format_warning(message, category, filename, lineno, line=None) -> str:
@@ -1012,7 +1040,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"cmax: error: {message}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"cmax: interrupted; {_INTERRUPTED.get(args.command, _INTERRUPTED[None])}", file=sys.stderr)
+        print(f"cmax: interrupted; {_interrupted(args)}", file=sys.stderr)
         return 130
     finally:
         warnings.formatwarning = default_format

@@ -37,7 +37,7 @@ sequences (1 s, 0.8 s and 1 s instead of 4 s, 3 s and 3 s).
 ``<scene>_calib/`` or ``<seq>_calib/`` holding ``camchain-*.yaml`` for the egomotion solver), with a
 message naming whatever is missing.
 
-Results go under ``OUT/runs/<seq>/`` (result files) and ``OUT/eval/<seq>/<method>_dt<k>/`` (``metrics.json``
+Results go under ``OUT/runs/<seq>/`` (result files) and ``OUT/eval/<seq>/<k>_<method>_dt<dt>/`` (``metrics.json``
 and figures). A rerun recomputes them from the cached sequences; the solvers, the network and the
 evaluation are deterministic, so the numbers are identical.
 """
@@ -125,11 +125,14 @@ def _say(message: str) -> None:
 
 
 def _cmax(args: list[str], what: str) -> None:
-    """Run one ``cmax`` subcommand in-process; a non-zero exit status raises :class:`DemoError`."""
+    """Run one ``cmax`` subcommand in-process; a non-zero exit status raises :class:`DemoError`, an
+    interrupted one (status 130) KeyboardInterrupt again (the demo's own message, not the subcommand's)."""
     from scripts.cli import main
 
     _say("$ cmax " + " ".join(args))
     rc = main(args)
+    if rc == 130:
+        raise KeyboardInterrupt
     if rc != 0:
         raise DemoError(f"{what} failed (cmax {args[0]} exited with status {rc}; its message is above)")
 

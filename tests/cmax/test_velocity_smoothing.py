@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from cmax.result_file import SolveResult, read_result, write_result
+from cmax.result_file import ResultFileError, SolveResult, read_result, update_result, write_result
 from cmax.velocity_smoothing import RAW_KEY, smooth_result_velocities, smooth_velocities
 
 
@@ -69,7 +69,7 @@ def test_bad_arguments():
 def _result(path, k=6, unit="m/s", extras=None):
     rng = np.random.default_rng(2)
     v = rng.normal(size=(k, 3))
-    res = SolveResult(np.arange(k) * 0.1, np.arange(k) * 0.1 + 0.05, np.zeros((k, 2, 4, 5), np.float32),
+    res = SolveResult(np.arange(k) * 0.1, np.arange(k) * 0.1 + 0.05, rng.normal(size=(k, 2, 4, 5)).astype(np.float32),
                       np.ones(k), np.full(k, 0.5), np.zeros(k), np.zeros(k, np.int64), np.full(k, 100),
                       ("ok",) * (k - 1) + ("no_motion",), (4, 5), None, None,
                       extras if extras is not None else {"linear_velocity": v,
@@ -87,7 +87,9 @@ def test_result_file_in_place_twice_is_once(tmp_path):
     np.testing.assert_allclose(once.extras["linear_velocity"], smooth_velocities(centres, v, res.ok, 0.1))
     np.testing.assert_array_equal(once.extras[RAW_KEY], v)
     np.testing.assert_array_equal(once.extras["angular_velocity_rad_per_s"], res.extras["angular_velocity_rad_per_s"])
-    assert once.attrs["velocity_smoothing_sigma_s"] == 0.1 and once.status == res.status
+    assert once.attrs["post_processing"]["velocity_smoothing_sigma_s"] == 0.1 and once.status == res.status
+    assert once.attrs["method"] == "stereo_egomotion"  # the file's other settings kept
+    np.testing.assert_array_equal(once.flow_px_per_s, res.flow_px_per_s)
     smooth_result_velocities(path, 0.1)  # from the kept per-window velocities again: the same file contents
     twice = read_result(path)
     np.testing.assert_array_equal(twice.extras["linear_velocity"], once.extras["linear_velocity"])
@@ -99,3 +101,18 @@ def test_result_file_in_place_twice_is_once(tmp_path):
     rot, _ = _result(tmp_path / "rot.h5", extras={"angular_velocity_rad_per_s": np.zeros((6, 3))})
     with pytest.raises(ValueError, match="no linear_velocity to smooth"):
         smooth_result_velocities(rot, 0.1)
+
+
+def test_update_result_checks_names_and_window_counts(tmp_path):
+    path, res = _result(tmp_path / "r.h5")
+    before = path.read_bytes()
+    with pytest.raises(ResultFileError, match="reserved or invalid"):
+        update_result(path, {"status": np.zeros(6)})
+    with pytest.raises(ResultFileError, match=r"extra array x has shape \(5,\), expected first dimension 6"):
+        update_result(path, {"x": np.zeros(5)})
+    assert path.read_bytes() == before and not list(tmp_path.glob(".*.tmp"))  # nothing half-written
+    update_result(path, {"x": np.arange(6.0)}, {"note": {"a": 1}})
+    r = read_result(path)
+    np.testing.assert_array_equal(r.extras["x"], np.arange(6.0))
+    assert r.attrs["note"] == {"a": 1} and r.attrs["linear_velocity_unit"] == "m/s"
+    assert read_result(path, load_flow=False, extras=("x",)).extras.keys() == {"x"}

@@ -456,6 +456,10 @@ def test_relative_inverse_depth_is_scored_median_scaled_apart(seq, tmp_path):
                       extras={"inverse_depth": pattern * scale})
         errors.append(run(seq, p, tmp_path / f"s{scale}")["depth_scale_aligned"]["10"])
     assert errors[0] == pytest.approx(errors[1], rel=1e-5) and errors[0] > 0.1
+    # a monocular file without the unit attribute (written through the Python API) is relative too
+    bare = make_pred(tmp_path / "bare.h5", seq["data"], 1, lambda k, t0, t1: V, attrs={"method": "egomotion"},
+                     extras={"inverse_depth": pattern})
+    assert run(seq, bare, tmp_path / "bare")["depth_scale_aligned"]["10"] == pytest.approx(errors[0], rel=1e-5)
     # the same values with the metric unit are scored as metric depth
     metric = make_pred(tmp_path / "metric.h5", seq["data"], 1, lambda k, t0, t1: V,
                        attrs={"method": "toy", "inverse_depth_unit": "1/m"}, extras={"inverse_depth": pattern})

@@ -73,7 +73,12 @@ def test_egomotion_and_stereo_write_velocities_and_depth(sim, tmp_path, capsys):
         centres = 0.5 * (sm.t0_s + sm.t1_s)
         np.testing.assert_allclose(sm.extras["linear_velocity"],
                                    smooth_velocities(centres, res.extras["linear_velocity"], ok, 0.5, unit=True))
-        assert sm.attrs["velocity_smoothing_sigma_s"] == 0.5
+        assert sm.attrs["post_processing"]["velocity_smoothing_sigma_s"] == 0.5
+    # a run in which no window was solved has no velocity to smooth: said so, not a traceback
+    rc, _, err = cli(capsys, "solve", sim["data"], "--out", tmp_path / "none.h5", "--method", "egomotion", "--calib",
+                     sim["camchain"], "--no-progress", "--frame-step", 6, "--smooth-velocity", 0.5, "--set",
+                     "min_events=100000000")
+    assert rc == 0 and "nothing to smooth" in err, err
     for method, value, msg in (("rotation", 0.1, "applies to --method egomotion|stereo-egomotion"),
                                ("egomotion", 0.0, "must be a positive number of seconds")):
         rc, _, err = cli(capsys, "solve", sim["data"], "--out", tmp_path / "bad.h5", "--method", method, "--calib",
