@@ -72,6 +72,7 @@ import math
 import os
 import random
 import signal
+import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -720,6 +721,20 @@ def _run_training(config, run_dir: Path, ckpt: dict | None, model: torch.nn.Modu
     board = tensorboard_writer(run_dir / "tensorboard")
     if header is not None:
         loss_keys = header[4:-1]
+    # Ctrl-C: the step under way finishes, a checkpoint of it is written (resumable exactly, as the
+    # periodic ones), then KeyboardInterrupt; a second Ctrl-C stops at once (the main thread only)
+    interrupt = {"asked": False}
+
+    def ask_to_stop(signum, frame):
+        if interrupt["asked"]:
+            raise KeyboardInterrupt
+        interrupt["asked"] = True
+        bar.write("interrupted: finishing this step and writing a checkpoint (Ctrl-C again to stop at once)")
+
+    # (not where Ctrl-C is ignored, as for a background job of a shell, or outside the main thread)
+    main_thread = (threading.current_thread() is threading.main_thread()
+                   and signal.getsignal(signal.SIGINT) is not signal.SIG_IGN)
+    previous = signal.signal(signal.SIGINT, ask_to_stop) if main_thread else None
     try:
         model.train()
         while step < config.steps:
@@ -772,6 +787,9 @@ def _run_training(config, run_dir: Path, ckpt: dict | None, model: torch.nn.Modu
                         board.add_scalar(k, float(terms[k].detach()), step)
                 bar.update(1)
                 bar.set_postfix(loss=f"{value:.4g}", epoch=epoch)
+                if interrupt["asked"]:
+                    _save_checkpoint(ckpt_path, state())
+                    raise KeyboardInterrupt
                 if step % config.checkpoint_every == 0:
                     checkpoint()
             else:
@@ -779,6 +797,8 @@ def _run_training(config, run_dir: Path, ckpt: dict | None, model: torch.nn.Modu
             break
         checkpoint()
     finally:
+        if main_thread:
+            signal.signal(signal.SIGINT, previous if previous is not None else signal.default_int_handler)
         fh.close()
         bar.close()
         if board is not None:

@@ -994,8 +994,8 @@ def build_parser() -> argparse.ArgumentParser:
 _INTERRUPTED = {
     "solve": "finished windows are kept, run again with --resume to continue",
     "evaluate": "finished windows are kept, run again with --resume to continue",
-    "train": "the run's last checkpoint is kept (written every checkpoint_every steps; later steps are lost), "
-             "run again with --resume to continue from it",
+    "train": "the run's checkpoint is kept (of the step under way at the first Ctrl-C; after a second one, the "
+             "last of every checkpoint_every steps), run again with --resume to continue from it",
     "demo": "the simulated sequences finished so far are cached; a rerun redoes the results",
     "simulate": "the sequence may be partly written: run again with --overwrite",
     None: "nothing was written (the output is written whole, at the end)",

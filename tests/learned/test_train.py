@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import os
 import shutil
+import signal
 
 import pytest
 import torch
@@ -113,6 +115,29 @@ def test_refuses_other_architecture_config_and_overwrite(straight, sim_file):
     # nothing of the run was touched
     assert load_checkpoint(run / "checkpoint.pt")["step"] == 6
     assert len(_rows(run / "metrics.csv")) == 7
+
+
+def test_ctrl_c_finishes_the_step_checkpoints_it_and_resumes_exactly(straight, sim_file, tmp_path, monkeypatch):
+    summary, run = straight
+    real = train_mod._loss_fn
+    calls = {"n": 0}
+
+    def interrupted_in_step_2(flows, batch, config, step=0):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            os.kill(os.getpid(), signal.SIGINT)  # as a terminal's Ctrl-C, in the middle of step 2
+        return real(flows, batch, config, step)
+
+    monkeypatch.setattr(train_mod, "_loss_fn", interrupted_in_step_2)
+    with pytest.raises(KeyboardInterrupt):
+        train(CFG, sim_file, tmp_path, progress=False)
+    assert load_checkpoint(tmp_path / "checkpoint.pt")["step"] == 2  # step 2 finished; checkpoint_every is 3
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is given back
+    monkeypatch.setattr(train_mod, "_loss_fn", real)
+    resumed = train(CFG, sim_file, tmp_path, resume=True, progress=False)
+    assert resumed["start_step"] == 2 and resumed["losses"] == summary["losses"][2:]
+    assert _same_weights(run / "checkpoint.pt", tmp_path / "checkpoint.pt")
+    assert _rows(tmp_path / "metrics.csv") == _rows(run / "metrics.csv")
 
 
 def test_same_seed_same_checkpoint_bytes(straight, sim_file, tmp_path):

@@ -98,7 +98,7 @@ def test_interrupt_messages_say_what_each_command_keeps(sim, tmp_path, capsys, m
     (tmp_path / "r").mkdir()
     (tmp_path / "r" / "checkpoint.pt").write_bytes(b"a checkpoint")
     rc, _, err = cli(capsys, "train", "--data", sim["data"], "--out", tmp_path / "r", "--no-progress")
-    assert rc == 130 and "the run's last checkpoint is kept" in err and "--resume" in err
+    assert rc == 130 and "the run's checkpoint is kept" in err and "--resume" in err
     rc, _, err = cli(capsys, "predict", "--checkpoint", tmp_path / "c.pt", "--data", sim["data"], "--dt", 1,
                      "--out", tmp_path / "p.h5", "--no-progress")
     assert rc == 130 and "nothing was written" in err and "--resume" not in err
