@@ -715,20 +715,18 @@ def _run_train(args) -> int:
             config = config_cls()
         if args.steps is not None:
             config = dataclasses.replace(config, steps=int(args.steps))
-        # file paths are stored absolute: a run resumes from any folder
         if args.calib is not None:
-            config = dataclasses.replace(config, calib=str(Path(args.calib).resolve()))
+            config = dataclasses.replace(config, calib=str(args.calib))
         if args.val is not None:
-            config = dataclasses.replace(config, val_data=str(Path(args.val[0]).resolve()),
-                                         val_gt=str(Path(args.val[1]).resolve()))
+            config = dataclasses.replace(config, val_data=str(args.val[0]), val_gt=str(args.val[1]))
         if args.threads is not None:
             config = dataclasses.replace(config, threads=int(args.threads))
         if args.init is not None:
-            config = dataclasses.replace(config, init_checkpoint=str(Path(args.init).resolve()))
+            config = dataclasses.replace(config, init_checkpoint=str(args.init))
         if args.teacher is not None:
             if len(args.teacher) != len(args.data):
                 raise CliError(f"--teacher needs one file per --data file ({len(args.data)}), got {len(args.teacher)}")
-            config = dataclasses.replace(config, teacher_files=tuple(str(Path(t).resolve()) for t in args.teacher))
+            config = dataclasses.replace(config, teacher_files=tuple(str(t) for t in args.teacher))
             weights = [n for n in ("teacher_weight", "pose_teacher_weight") if hasattr(config, n)]
             if not any(getattr(config, n) > 0 for n in weights):
                 raise CliError(f"--teacher is given but the config's {' and '.join(weights)} "

@@ -80,19 +80,24 @@ def test_resume_matches_an_uninterrupted_run(straight, sim_file, tmp_path):
     assert all(torch.equal(oa[k]["exp_avg_sq"], ob[k]["exp_avg_sq"]) for k in oa)
 
 
-def test_nan_stops_keeps_last_good_checkpoint_and_resume_recovers(straight, sim_file, tmp_path, monkeypatch):
-    summary, run = straight
+def _hook_loss(monkeypatch, call: int, effect):
+    """Replace the training loss by one that applies ``effect(terms)`` to the terms of its ``call``-th
+    call (1-based); returns the real loss, to put back."""
     real = train_mod._loss_fn
     calls = {"n": 0}
 
-    def poisoned(flows, batch, config, step=0):
+    def hooked(flows, batch, config, step=0):
         calls["n"] += 1
         out = real(flows, batch, config, step)
-        if calls["n"] == 5:
-            out["loss"] = out["loss"] * float("nan")
-        return out
+        return effect(out) if calls["n"] == call else out
 
-    monkeypatch.setattr(train_mod, "_loss_fn", poisoned)
+    monkeypatch.setattr(train_mod, "_loss_fn", hooked)
+    return real
+
+
+def test_nan_stops_keeps_last_good_checkpoint_and_resume_recovers(straight, sim_file, tmp_path, monkeypatch):
+    summary, run = straight
+    real = _hook_loss(monkeypatch, 5, lambda out: {**out, "loss": out["loss"] * float("nan")})
     with pytest.raises(TrainingError, match=r"step 5: the loss is nan.*last good checkpoint is kept.*step 3"):
         train(CFG, sim_file, tmp_path, progress=False)
     assert load_checkpoint(tmp_path / "checkpoint.pt")["step"] == 3
@@ -119,16 +124,12 @@ def test_refuses_other_architecture_config_and_overwrite(straight, sim_file):
 
 def test_ctrl_c_finishes_the_step_checkpoints_it_and_resumes_exactly(straight, sim_file, tmp_path, monkeypatch):
     summary, run = straight
-    real = train_mod._loss_fn
-    calls = {"n": 0}
 
-    def interrupted_in_step_2(flows, batch, config, step=0):
-        calls["n"] += 1
-        if calls["n"] == 2:
-            os.kill(os.getpid(), signal.SIGINT)  # as a terminal's Ctrl-C, in the middle of step 2
-        return real(flows, batch, config, step)
+    def ctrl_c(out):
+        os.kill(os.getpid(), signal.SIGINT)  # as a terminal's Ctrl-C, in the middle of step 2
+        return out
 
-    monkeypatch.setattr(train_mod, "_loss_fn", interrupted_in_step_2)
+    real = _hook_loss(monkeypatch, 2, ctrl_c)
     with pytest.raises(KeyboardInterrupt):
         train(CFG, sim_file, tmp_path, progress=False)
     assert load_checkpoint(tmp_path / "checkpoint.pt")["step"] == 2  # step 2 finished; checkpoint_every is 3
