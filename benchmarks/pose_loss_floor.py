@@ -4,7 +4,7 @@ Usage::
 
     python benchmarks/pose_loss_floor.py DATA.hdf5 GT.hdf5 CALIB [--dt 1] [--step 4] [--min-events 1000]
                                          [--right-weight 0] [--objective timestamp|variance|gradient]
-                                         [--eps 0.05]
+                                         [--eps 0.05] [--depth-sampling reference|pixel]
 
 For every ``step``-th window of ``dt`` frames (left camera), the stereo solver's motion refinement
 (:meth:`cmax.stereo.StereoEgomotionSolver.refine_with_depth`: L-BFGS-B over ``w`` and ``v`` on the timestamp
@@ -24,7 +24,11 @@ negative variance or mean squared gradient of the image of warped events at the 
 (:mod:`cmax.objectives`; L-BFGS-B over the same six parameters, 30,000 events, left window only), to
 tell a floor of the timestamp loss from one of the data. ``--eps E``: the timestamp loss's ``eps``
 (``T = St / (S1 + eps)``; default the solvers' 0.05, :class:`cmax.egomotion.EgomotionConfig`). An accuracy
-tool, not a speed benchmark: nothing is timed.
+tool, not a speed benchmark: nothing is timed. ``--depth-sampling``: where each event reads the GT depth
+(``StereoEgomotionSolver(refine_depth_sampling=...)``): ``reference`` (the default, as the solver's) at its
+position at the depth frame's time, moved there by the GT motion's rigid flow (the oracle counterpart of
+the solver's matching flow); ``pixel`` at its own pixel (how every figure before 2026-12-14 11:00 UTC was
+measured). The contrast objectives read it at the pixel.
 
 What ``--eps`` showed (2026-12-14, ``benchmarks/README.md``): the first figure falls with ``eps`` (indoor
 dt = 4, seed 2: 3.81 deg at 0.05, 2.21 at 0.01, 0.84 at 1e-4), but the second rises (4.39, 6.91, 63.9
@@ -41,9 +45,10 @@ from scipy.optimize import minimize
 
 from cmax.egomotion import EgomotionConfig
 from cmax.loss_kernels import sample
+from cmax.motion_models import DenseRigidBasis
 from cmax.mvsec import MvsecData
 from cmax.objectives import iwe_gradient_magnitude_loss, iwe_variance_loss
-from cmax.stereo import StereoEgomotionSolver, rigid_linear_bases
+from cmax.stereo import DEPTH_SAMPLINGS, StereoEgomotionSolver, rigid_linear_bases
 from eval.metrics import arpe_deg, pose_at, relative_pose
 from eval.mvsec_gt import MvsecGT
 from learned.egodepth_geometry import rotation_matrix_to_rotvec
@@ -75,14 +80,16 @@ def _contrast_refine(objective: str, camera, ev, t0: float, t1: float, rho: np.n
 
 
 def pose_loss_floor(data_path, gt_path, calib, dt: int = 1, step: int = 4, min_events: int = 1000,
-                    right_weight: float = 0.0, objective: str = "timestamp", eps: float | None = None) -> dict:
+                    right_weight: float = 0.0, objective: str = "timestamp", eps: float | None = None,
+                    depth_sampling: str = "reference") -> dict:
     """Per-window ARPE (deg) of the loss minimum from the GT motion (``from_gt``), from the mean direction
     (``from_mean``), and of the mean direction itself (``mean_direction``), over the windows with at least
     ``min_events`` events and GT translation (module docstring); ``at_start``: windows whose GT start
     the refinement could not improve. ``right_weight`` > 0: the right window's loss is added with that
     weight (``StereoEgomotionSolver(refine_right_weight=...)``), at the right camera's view of the GT depth.
     ``objective``: one of :data:`OBJECTIVES` (module docstring; the contrast objectives ignore
-    ``right_weight`` and ``eps``). ``eps``: the timestamp loss's (None: ``EgomotionConfig``'s default)."""
+    ``right_weight`` and ``eps``). ``eps``: the timestamp loss's (None: ``EgomotionConfig``'s default).
+    ``depth_sampling``: ``"reference"`` or ``"pixel"`` (module docstring)."""
     if objective not in OBJECTIVES:
         raise ValueError(f"unknown objective {objective!r}; use one of {OBJECTIVES}")
     if eps is not None and not eps > 0:
@@ -93,7 +100,9 @@ def pose_loss_floor(data_path, gt_path, calib, dt: int = 1, step: int = 4, min_e
     right_data = MvsecData(data_path, "right", tuple(data.sensor_size))
     gt = MvsecGT(gt_path)
     try:
-        solver = StereoEgomotionSolver(left, right, right_data, config=config, refine_right_weight=right_weight)
+        solver = StereoEgomotionSolver(left, right, right_data, config=config, refine_right_weight=right_weight,
+                                       refine_depth_sampling=depth_sampling)
+        dense = DenseRigidBasis(left)
         pts, poses = gt.pose_ts, gt.poses()
         cases = []
         for t0, t1, e0, e1 in data.frame_windows(dt, step):
@@ -102,20 +111,23 @@ def pose_loss_floor(data_path, gt_path, calib, dt: int = 1, step: int = 4, min_e
             rel = relative_pose(pose_at(pts, poses, t0), pose_at(pts, poses, t1))
             if np.linalg.norm(rel[:3, 3]) == 0:
                 continue
-            depth = gt.depth(int(np.argmin(np.abs(gt.depth_ts - t0))))
+            k = int(np.argmin(np.abs(gt.depth_ts - t0)))
+            depth = gt.depth(k)
             with np.errstate(divide="ignore", invalid="ignore"):
                 rho = np.where(np.isfinite(depth) & (depth > 0), 1.0 / depth, 0.0)
             rev = right_data.events_between_times(t0, t1) if right_weight > 0 else None
-            cases.append((data.events(e0, e1), t0, t1, rel, rho, rev))
+            cases.append((data.events(e0, e1), t0, t1, rel, rho, rev, (gt.depth_ts[k] - t0) / (t1 - t0)))
         if not cases:
             raise ValueError(f"{data_path}: no window with {min_events} events and GT motion")
         mean_dir = np.mean([c[3][:3, 3] / np.linalg.norm(c[3][:3, 3]) for c in cases], axis=0)
         mean_dir /= np.linalg.norm(mean_dir)
         from_gt, from_mean, baseline, at_start = [], [], [], 0
-        for ev, t0, t1, rel, rho, rev in cases:
+        for ev, t0, t1, rel, rho, rev, tau_depth in cases:
             dur = t1 - t0
             t_gt = rel[:3, 3]
             w = rotation_matrix_to_rotvec(rel[:3, :3][None])[0] / dur
+            # where the GT motion puts each event at the depth frame's time (the GT flow, px/s)
+            at = {"depth_flow": dense.flow(w, t_gt / dur, rho), "tau_ref": tau_depth}
             v_mean = mean_dir * np.linalg.norm(t_gt) / dur
             if objective != "timestamp":
                 from_gt.append(arpe_deg(_contrast_refine(objective, left, ev, t0, t1, rho, w, t_gt / dur)[1], t_gt))
@@ -123,10 +135,10 @@ def pose_loss_floor(data_path, gt_path, calib, dt: int = 1, step: int = 4, min_e
                                           t_gt))
                 baseline.append(arpe_deg(mean_dir, t_gt))
                 continue
-            out = solver.refine_with_depth(ev, t0, t1, rho, w, t_gt / dur, right_events=rev)
+            out = solver.refine_with_depth(ev, t0, t1, rho, w, t_gt / dur, right_events=rev, **at)
             at_start += out is None
             from_gt.append(0.0 if out is None else arpe_deg(out[1], t_gt))
-            out = solver.refine_with_depth(ev, t0, t1, rho, np.zeros(3), v_mean, right_events=rev)
+            out = solver.refine_with_depth(ev, t0, t1, rho, np.zeros(3), v_mean, right_events=rev, **at)
             from_mean.append(arpe_deg(mean_dir, t_gt) if out is None else arpe_deg(out[1], t_gt))
             baseline.append(arpe_deg(mean_dir, t_gt))
         return {"from_gt": np.array(from_gt), "from_mean": np.array(from_mean), "mean_direction": np.array(baseline),
@@ -151,10 +163,12 @@ def main(argv=None) -> int:
                     help="the objective whose minimum is measured (default: the timestamp loss)")
     ap.add_argument("--eps", type=float, default=None,
                     help="the timestamp loss's eps (default: the solvers', 0.05); see the module docstring")
+    ap.add_argument("--depth-sampling", choices=DEPTH_SAMPLINGS, default="reference",
+                    help="where each event reads the GT depth (default reference; see the module docstring)")
     args = ap.parse_args(argv)
     try:
         r = pose_loss_floor(args.data, args.gt, args.calib, args.dt, args.step, args.min_events,
-                            args.right_weight, args.objective, args.eps)
+                            args.right_weight, args.objective, args.eps, args.depth_sampling)
     except ValueError as exc:
         raise SystemExit(f"pose_loss_floor: {exc}") from exc
     print(f"{r['windows']} windows (dt = {args.dt}, every {args.step}th); ARPE deg, mean / median:")

@@ -5,7 +5,7 @@ Usage::
     python benchmarks/stereo_depth.py [--out DIR] [--duration 2] [--seed 1]
                                       [--cases indoor_flying:4 indoor_flying:1 outdoor_driving:1]
                                       [--min-window-events N] [--smooth-velocity SIGMA_S]
-                                      [--methods matching scale]
+                                      [--methods matching scale] [--stereo-depth-sampling reference|pixel]
                                       [--set FIELD=VALUE ...] [--tag TAG]
 
 For each case ``SCENE:DT`` it simulates ``SCENE`` (``cmax simulate``, both cameras, full DAVIS 346
@@ -20,8 +20,9 @@ the depth frames ``cmax evaluate`` uses, of the windows the matching solve score
 tool, not a speed benchmark). ``--min-window-events N``: the solves get ``cmax solve``'s option of that
 name (a window with fewer events is solved on the N events centred on it; its depth is scored at its
 own events, as always); their files are named ``..._mweN.h5``. ``--methods``: only these depth methods.
-``--set``: ``cmax solve``'s (any solver setting, recorded in the files); ``--tag``: added to the files'
-names, to keep a variant's files apart from the default's.
+``--set``: ``cmax solve``'s (any solver setting, recorded in the files); ``--stereo-depth-sampling``:
+``cmax solve``'s, for the matching method (default: its default); ``--tag``: added to the files' names, to
+keep a variant's files apart from the default's.
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ from _cases import add_variant_options, sequence, solve_and_evaluate, variant
 
 from cmax.mvsec import MvsecData
 from cmax.result_file import read_result
-from cmax.stereo import DEPTH_METHODS, NO_MOTION_DEPTH
+from cmax.stereo import DEPTH_METHODS, DEPTH_SAMPLINGS, NO_MOTION_DEPTH
 from eval.metrics import event_count_image
 from eval.mvsec_gt import MvsecGT
 
@@ -70,10 +71,18 @@ def main(argv=None) -> int:
     p.add_argument("--methods", nargs="+", choices=DEPTH_METHODS, default=list(DEPTH_METHODS),
                    help="the --stereo-depth methods to run (default: all; the GT mean is measured on "
                         "matching's windows when it runs, else on the first method's)")
+    p.add_argument("--stereo-depth-sampling", choices=DEPTH_SAMPLINGS, default=None,
+                   help="cmax solve's option of that name, for the matching method (default: its default)")
     add_variant_options(p)
     args = p.parse_args(argv)
     extra, tag = variant(args)
     methods = list(dict.fromkeys(args.methods))
+
+    def sampling(method):
+        if args.stereo_depth_sampling is None or method != "matching":
+            return []
+        return ["--stereo-depth-sampling", args.stereo_depth_sampling]
+
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     cols = ([f"{m}: depth error at 10 m" for m in methods] + [f"{m}: ARPE / ARRE" for m in methods]
@@ -90,7 +99,7 @@ def main(argv=None) -> int:
             pred = out / f"{name}_dt{dt}_{method}{tag}.h5"
             m, seconds = solve_and_evaluate(data, gt, pred, dt, [
                 "--method", "stereo-egomotion", "--calib", calib, "--frame-step", 4, "--stereo-depth", method,
-                *extra])
+                *sampling(method), *extra])
             secs.append(seconds / max(1, len(MvsecData(data, "left").frame_windows(dt, 4))))
             errors.append(m.get("depth", {}).get("10", float("nan")))
             frames.append(m.get("depth_details", {}).get("per_threshold", {}).get("10", {}).get("n_frames", 0))

@@ -382,8 +382,9 @@ class RotationSolver:
         return omega, its
 
     def _full_loss(self, win: _Window):
-        """(loss function of per-event flows at full resolution, its events' coordinates): on at most
-        ``score_max_events`` events (stride subsample), the score of ``loss_before`` / ``loss_after``."""
+        """(loss function of per-event flows at full resolution, its events' coordinates and normalised
+        times): on at most ``score_max_events`` events (stride subsample), the score of ``loss_before`` /
+        ``loss_after``."""
         level, xs, ys = self._level(win, None, 1.0, self.config.score_max_events)
 
         def loss(u, v):
@@ -391,7 +392,7 @@ class RotationSolver:
                 return float(level.zero_loss)  # measured when the level was made
             return float(level.time_loss(u, v, grad=False))
 
-        return loss, xs, ys
+        return loss, xs, ys, level.tau
 
     # -- public --------------------------------------------------------------------------------------
     def solve(self, events: Events, t0_s: float, t1_s: float) -> EgomotionResult:
@@ -406,7 +407,7 @@ class RotationSolver:
             return self._flagged(win, len(events), start, t0_s, t1_s)
         counter = [0]
         omega, its = self._solve_rotation(win, counter)
-        full, xs, ys = self._full_loss(win)
+        full, xs, ys, _ = self._full_loss(win)
         zero = np.zeros(xs.shape[0])
         before = full(zero, zero)
         sol = win.cache.get("rotation_solution")
@@ -599,7 +600,7 @@ class EgomotionSolver(RotationSolver):
         else:
             omega, its = self._solve_rotation(win, counter)
             omega, vel, rho, grid, its2 = self._solve_rigid(win, omega, counter)[:5]
-        full, xs, ys = self._full_loss(win)
+        full, xs, ys, _ = self._full_loss(win)
         zero = np.zeros(xs.shape[0])
         before = full(zero, zero)
         after = full(*RigidField(self.camera, xs, ys, grid).flow(omega, vel, rho))

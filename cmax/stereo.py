@@ -122,8 +122,8 @@ from .patch_model import PatchGrid
 from .rigid_fit import sphere_directions
 from .stereo_matching import _radii, _shift_sizes, fill_background, fill_nearest, match_disparity
 
-__all__ = ["DEPTH_FILLS", "DEPTH_METHODS", "DEFAULT_SPEEDS_M_PER_S", "MATCH_WINDOWS", "NO_MOTION_DEPTH",
-           "StereoEgomotionSolver", "rigid_linear_bases"]
+__all__ = ["DEPTH_FILLS", "DEPTH_METHODS", "DEPTH_SAMPLINGS", "DEFAULT_SPEEDS_M_PER_S", "MATCH_WINDOWS",
+           "NO_MOTION_DEPTH", "StereoEgomotionSolver", "rigid_linear_bases"]
 
 #: The ways to make the monocular solve metric (see the module docstring).
 DEPTH_METHODS = ("matching", "scale")
@@ -131,6 +131,10 @@ DEPTH_METHODS = ("matching", "scale")
 #: How ``"matching"`` fills the pixels without a match: along the row from the farther side, or from the
 #: nearest match in any direction.
 DEPTH_FILLS = ("background", "nearest")
+
+#: Where the motion refinement reads each event's inverse depth off the matched map
+#: (``StereoEgomotionSolver(refine_depth_sampling=...)``, ``cmax solve --stereo-depth-sampling``).
+DEPTH_SAMPLINGS = ("pixel", "reference")
 
 #: The status of a window the monocular solve calls ``no_motion`` (velocities zero) whose metric depth
 #: comes from matching its unwarped left and right events (``static_depth``): ``cmax evaluate`` scores
@@ -219,6 +223,13 @@ class StereoEgomotionSolver:
             apart (deg) the kept starts' translations must be.
         refine_right_weight: the weight of the right window's timestamp loss in the refinement (module
             docstring; 0: the left window only).
+        refine_depth_sampling: where the refinement reads each event's inverse depth off the matched map
+            (:data:`DEPTH_SAMPLINGS`): ``"pixel"`` (the default): at the event's own pixel; ``"reference"``:
+            at the event's position at the map's time, where the matching's flow put it
+            (:meth:`_event_inverse_depth`). The second is the consistent reading and lowers the loss's
+            own floor (GT depth and motion, indoors: 3.81 -> 3.01 deg), but on the solver's 12 benchmark
+            cases it was no better (mean ARPE 10.05 -> 11.95 deg on seeds 1-2, 14.18 -> 14.18 on seeds
+            3-4; ``benchmarks/README.md``), so it is an option.
         static_depth: (``"matching"``) windows the monocular solve calls ``no_motion`` get the metric depth
             of their unwarped events, status :data:`NO_MOTION_DEPTH` (the velocities stay zero); False:
             they stay ``no_motion`` without depth.
@@ -237,7 +248,8 @@ class StereoEgomotionSolver:
                  refine_max_loss_increase: float = 0.01, refine_search_directions: int = 64,
                  refine_search_flow_px: tuple = (0.5, 1.5, 4.0), refine_search_keep: int = 3,
                  refine_search_events: int = 7500, refine_search_separation_deg: float = 20.0,
-                 refine_right_weight: float = 1.0, static_depth: bool = True) -> None:
+                 refine_right_weight: float = 1.0, static_depth: bool = True,
+                 refine_depth_sampling: str = "pixel") -> None:
         config = EgomotionConfig() if config is None else config
         speeds_m_per_s = DEFAULT_SPEEDS_M_PER_S if speeds_m_per_s is None else speeds_m_per_s
         if left.sensor_size != right.sensor_size:
@@ -308,6 +320,9 @@ class StereoEgomotionSolver:
             raise ValueError(f"refine_right_weight must be >= 0 (0: the left window only), got {refine_right_weight}")
         self.refine_right_weight = float(refine_right_weight)
         self.static_depth = bool(static_depth)
+        if refine_depth_sampling not in DEPTH_SAMPLINGS:
+            raise ValueError(f"unknown refine_depth_sampling {refine_depth_sampling!r}; use one of {DEPTH_SAMPLINGS}")
+        self.refine_depth_sampling = refine_depth_sampling
         self._directions = (sphere_directions(int(refine_search_directions)) if self.refine_search_keep
                             else np.zeros((0, 3)))
 
@@ -329,7 +344,8 @@ class StereoEgomotionSolver:
                        refine_search_keep=self.refine_search_keep,
                        refine_search_events=self.refine_search_events,
                        refine_search_separation_deg=self.refine_search_separation_deg,
-                       refine_right_weight=self.refine_right_weight, static_depth=self.static_depth)
+                       refine_right_weight=self.refine_right_weight, static_depth=self.static_depth,
+                       refine_depth_sampling=self.refine_depth_sampling)
         else:
             out.update(patch_px=self.patch_px, speeds_m_per_s=[float(self.speeds[0]), float(self.speeds[-1]),
                                                                  int(self.speeds.size)])
@@ -505,7 +521,8 @@ class StereoEgomotionSolver:
         vel = mono.linear_velocity * speed
         flow_out, loss_after = mono.flow_px_per_s, mono.loss_after
         if self.refine_motion:
-            refined = self._refine_motion(events, t0_s, duration, inverse_depth, omega, vel, search=True, right=right)
+            refined = self._refine_motion(events, t0_s, duration, inverse_depth, omega, vel, search=True, right=right,
+                                          depth_flow=flow, tau_ref=tau_ref)
             if refined is not None and not refined[2] <= mono.loss_after * (1.0 + self.refine_max_loss_increase):
                 refined = None  # the matched depth explains the events clearly worse than the monocular one
             if refined is not None:
@@ -517,7 +534,8 @@ class StereoEgomotionSolver:
                        seconds=mono.seconds + time.perf_counter() - start, extras={**mono.extras, **extras})
 
     def refine_with_depth(self, events: Events, t0_s: float, t1_s: float, inverse_depth, omega, vel,
-                          search: bool = False, right_events: Events | None = None):
+                          search: bool = False, right_events: Events | None = None, depth_flow=None,
+                          tau_ref: float = 0.0):
         """The motion refinement on its own: ``(w [rad/s], v [m/s], loss_after)`` minimising the timestamp
         loss of the left window ``events`` over ``[t0_s, t1_s)`` with the metric ``inverse_depth`` (H, W; 1/m,
         0 = infinitely far) held fixed, from ``(omega, vel)`` (with ``search``, also from the direction
@@ -525,14 +543,21 @@ class StereoEgomotionSolver:
         fails). With ``right_events`` and ``refine_right_weight`` > 0 the right window's loss is added, at
         the right camera's view of ``inverse_depth`` (:meth:`right_inverse_depth`); ``loss_after`` is the
         left window's. From the GT depth and motion, without the search, it finds the loss's own minimum
-        nearest the truth (``benchmarks/pose_loss_floor.py``)."""
+        nearest the truth (``benchmarks/pose_loss_floor.py``). ``depth_flow`` (2, H, W; px/s) and ``tau_ref``
+        (normalised window time): the map is the depth at ``tau_ref``, and with ``refine_depth_sampling``
+        ``"reference"`` each event reads it where ``depth_flow`` puts the event then; None: at its own pixel."""
         rho = np.asarray(inverse_depth, dtype=np.float64)
         if rho.shape != tuple(self.left.sensor_size) or not np.all(np.isfinite(rho)):
             raise ValueError(f"inverse_depth must be finite and {tuple(self.left.sensor_size)}, got {rho.shape}")
         if right_events is not None:
             self.right.check_sensor_size(right_events.sensor_size)
+        if depth_flow is not None:
+            depth_flow = np.asarray(depth_flow, dtype=np.float64)
+            if depth_flow.shape != (2, *rho.shape) or not np.all(np.isfinite(depth_flow)):
+                raise ValueError(f"depth_flow must be finite and (2, {rho.shape[0]}, {rho.shape[1]}), got "
+                                 f"{depth_flow.shape}")
         return self._refine_motion(events, float(t0_s), float(t1_s) - float(t0_s), rho, omega, vel, search,
-                                   right_events)
+                                   right_events, depth_flow, float(tau_ref))
 
     def right_inverse_depth(self, inverse_depth: np.ndarray) -> np.ndarray:
         """The right camera's inverse depth (H, W; 1/m) of the left camera's dense ``inverse_depth``: each
@@ -552,7 +577,19 @@ class StereoEgomotionSolver:
             return np.zeros((h, w))
         return fill_nearest(fill_background(out)) / (self.left.fx * self.right.baseline_m)
 
-    def _rigid_objective(self, win, inverse_depth: np.ndarray, max_events: int, right_view=None):
+    def _event_inverse_depth(self, rho_map: np.ndarray, x, y, tau, duration: float, depth_flow, tau_ref: float):
+        """The inverse depth (N,) of the events at ``(x, y)`` (full-resolution pixels), normalised times
+        ``tau``, off the map ``rho_map`` of the time ``tau_ref``. The matching splatted each event where the
+        window's flow ``depth_flow`` (px/s) puts it at ``tau_ref``, so that pixel of the map holds its
+        disparity; with ``refine_depth_sampling`` ``"reference"`` it is read there, else (or without
+        ``depth_flow``) at the event's own pixel."""
+        if depth_flow is None or self.refine_depth_sampling == "pixel":
+            return sample(rho_map, x, y)
+        dt = (tau_ref - tau) * duration
+        return sample(rho_map, x + dt * sample(depth_flow[0], x, y), y + dt * sample(depth_flow[1], x, y))
+
+    def _rigid_objective(self, win, inverse_depth: np.ndarray, max_events: int, right_view=None, depth_flow=None,
+                         tau_ref: float = 0.0):
         """``(fun, wu, wv, level)``: the timestamp loss of ``max_events`` events of ``win`` (stride subsample)
         as a function of ``theta = (w, v)`` per window with ``inverse_depth`` held fixed, and its gradient.
 
@@ -562,10 +599,13 @@ class StereoEgomotionSolver:
         (the right window, prepared, and its inverse depth): ``refine_right_weight`` times the right
         window's loss is added. The right camera, at ``B = (b, 0, 0)`` in the left camera's frame, moves
         with ``w`` and ``v + w x B``, so its flow is linear in ``theta`` too. ``wu``, ``wv`` and ``level``
-        are the left window's. ``fun(theta, grad=False)`` gives the value alone (about 0.75 of the cost)."""
+        are the left window's. ``fun(theta, grad=False)`` gives the value alone (about 0.75 of the cost).
+        ``depth_flow``, ``tau_ref``: where the events read their depth (:meth:`_event_inverse_depth`; the right
+        events by the same flow, as the matching warped them)."""
         def terms(camera, win, rho_map, baseline_m):
             level, xs, ys = self.mono._level(win, None, 1.0, max_events)
-            wu, wv = rigid_linear_bases(camera, xs, ys, sample(rho_map, xs, ys), baseline_m)
+            rho = self._event_inverse_depth(rho_map, xs, ys, level.tau, win.duration, depth_flow, tau_ref)
+            wu, wv = rigid_linear_bases(camera, xs, ys, rho, baseline_m)
             return level, np.ascontiguousarray(wu * level.scale), np.ascontiguousarray(wv * level.scale)
 
         level, wu, wv = terms(self.left, win, inverse_depth, 0.0)
@@ -589,14 +629,16 @@ class StereoEgomotionSolver:
 
         return fun, wu, wv, level
 
-    def _search_starts(self, win, inverse_depth: np.ndarray, here: np.ndarray, lo: np.ndarray) -> list[np.ndarray]:
+    def _search_starts(self, win, inverse_depth: np.ndarray, here: np.ndarray, lo: np.ndarray, depth_flow=None,
+                       tau_ref: float = 0.0) -> list[np.ndarray]:
         """The direction search's starts (per-window ``theta``; module docstring): every direction of
         ``refine_search_directions`` at each flow of ``refine_search_flow_px`` (px per window, the median
         over the events), with the rotation of ``here`` and with none, scored on ``refine_search_events``
         events; the ``refine_search_keep`` best whose translations lie more than
         ``refine_search_separation_deg`` apart. The starts are scored on the left window alone (scoring the
         right one too gave the same accuracy at a third more time)."""
-        fun, wu, wv, level = self._rigid_objective(win, inverse_depth, self.refine_search_events)
+        fun, wu, wv, level = self._rigid_objective(win, inverse_depth, self.refine_search_events,
+                                                   depth_flow=depth_flow, tau_ref=tau_ref)
         # px of translational flow per metre per window at the scored events, for every direction
         mag = np.hypot(wu[:, 3:] @ self._directions.T, wv[:, 3:] @ self._directions.T) / level.scale
         per_metre = np.median(mag, axis=0)
@@ -619,12 +661,13 @@ class StereoEgomotionSolver:
         return kept
 
     def _refine_motion(self, events: Events, t0_s: float, duration: float, inverse_depth: np.ndarray, omega, vel,
-                       search: bool = False, right: Events | None = None):
+                       search: bool = False, right: Events | None = None, depth_flow=None, tau_ref: float = 0.0):
         """(w [rad/s], v [m/s], loss_after) minimising the timestamp loss with ``inverse_depth`` (1/m, dense)
         held fixed, from ``(omega, vel)`` (and, with ``search``, from the direction search's best starts too:
         the lowest of the refined minima wins); None where the start is already the lowest or the solve fails.
         ``right``: the right window's events, whose loss is added at the right camera's view of the depth
-        when ``refine_right_weight`` > 0 (:meth:`_rigid_objective`); ``loss_after`` is the left window's."""
+        when ``refine_right_weight`` > 0 (:meth:`_rigid_objective`); ``loss_after`` is the left window's.
+        ``depth_flow``, ``tau_ref``: where each event reads its depth (:meth:`_event_inverse_depth`)."""
         mono = self.mono
         win = mono._prepare(events, t0_s, t0_s + duration)
         if isinstance(win, str):
@@ -634,7 +677,8 @@ class StereoEgomotionSolver:
             rwin = mono._prepare(right, t0_s, t0_s + duration)
             if not isinstance(rwin, str):
                 right_view = (rwin, self.right_inverse_depth(inverse_depth))
-        fun, wu, wv, level = self._rigid_objective(win, inverse_depth, self.refine_max_events, right_view)
+        fun, wu, wv, level = self._rigid_objective(win, inverse_depth, self.refine_max_events, right_view,
+                                                   depth_flow, tau_ref)
         # bounds: per parameter (the others at zero), 90 % of the events' flows within the canvas margin
         # (a bound from the largest flow would hold v to the nearest matched point: 0.1 m per window at
         # MVSEC's baseline, below a car's motion per frame)
@@ -658,13 +702,14 @@ class StereoEgomotionSolver:
             refine(start)
             if search and self.refine_search_keep > 0:
                 # the search's starts take the rotation of the refined start (and zero)
-                for s0 in self._search_starts(win, inverse_depth, start if best is None else best.x, lo):
+                for s0 in self._search_starts(win, inverse_depth, start if best is None else best.x, lo, depth_flow,
+                                              tau_ref):
                     refine(s0)
         if best is None:
             return None
         theta = best.x
-        full, fx, fy = mono._full_loss(win)
-        frho = sample(inverse_depth, fx, fy)
+        full, fx, fy, ftau = mono._full_loss(win)
+        frho = self._event_inverse_depth(inverse_depth, fx, fy, ftau, duration, depth_flow, tau_ref)
         ru, rv = rotation_basis(self.left, fx, fy)
         tu, tv = translation_basis(self.left, fx, fy)
         after = full(ru @ theta[:3] + frho * (tu @ theta[3:]), rv @ theta[:3] + frho * (tv @ theta[3:]))

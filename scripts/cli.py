@@ -22,7 +22,8 @@ raw grid (:mod:`cmax.rectified`);
 ``--stereo-depth matching|scale`` how stereo-egomotion makes depth and speed metric (:mod:`cmax.stereo`);
 ``--stereo-right-weight W`` the right window's weight in its motion refinement (default 1; 0: left only);
 ``--no-static-depth`` leaves its windows without motion without depth (default: ``no_motion_depth``);
-``--stereo-match-window rows|square`` its matching windows (:data:`cmax.stereo.MATCH_WINDOWS`; default rows).
+``--stereo-match-window rows|square`` its matching windows (:data:`cmax.stereo.MATCH_WINDOWS`; default rows);
+``--stereo-depth-sampling pixel|reference`` where its refinement reads each event's depth (default pixel).
 ``--set FIELD=VALUE`` (repeatable) sets any field of the method's config (``PatchFlowConfig`` /
 ``EgomotionConfig``), the value a Python literal; it is recorded in the result file's solver settings.
 
@@ -68,7 +69,7 @@ from cmax.result_file import (
     read_result,
     summarize,
 )
-from cmax.stereo import DEPTH_METHODS, MATCH_WINDOWS
+from cmax.stereo import DEPTH_METHODS, DEPTH_SAMPLINGS, MATCH_WINDOWS
 from eval.evaluate import EvaluationError, evaluate_flow
 from eval.protocols import PROTOCOLS
 from eval.tables import FLOW_SEQUENCES, TableError, load_results, results_tables, tables_from_dirs, write_text_atomic
@@ -156,6 +157,10 @@ def _add_solve(p: argparse.ArgumentParser) -> None:
                    help="stereo-egomotion (matching): the stereo matching windows; rows (default: 15 x 23 px, the "
                         "first shiftable window moving along the row only) or square (23 x 23 px, square shifts "
                         "of 11 and 17 px: the matcher before 2026-12-14)")
+    p.add_argument("--stereo-depth-sampling", choices=DEPTH_SAMPLINGS, default=None,
+                   help="stereo-egomotion (matching): where the motion refinement reads each event's inverse depth "
+                        "off the matched map; pixel (default: at the event's own pixel) or reference (where the "
+                        "matching's flow put the event at the map's time)")
 
 
 #: ``cmax solve --method`` choices.
@@ -255,6 +260,8 @@ def _egomotion_solver(args, source):
                 extra["static_depth"] = False
             if args.stereo_match_window is not None:
                 extra["match_radius"], extra["match_shift_window"] = MATCH_WINDOWS[args.stereo_match_window]
+            if args.stereo_depth_sampling is not None:
+                extra["refine_depth_sampling"] = args.stereo_depth_sampling
             solver = StereoEgomotionSolver(cam, right_cam, right, config, depth_method=args.stereo_depth, **extra)
             attrs["stereo"] = solver.settings()
             attrs["linear_velocity_unit"] = "m/s"
@@ -337,7 +344,8 @@ def _check_solve_args(args) -> None:
         raise CliError("--stereo-depth applies to --method stereo-egomotion")
     for given, flag in ((args.stereo_right_weight is not None, "--stereo-right-weight"),
                         (args.no_static_depth, "--no-static-depth"),
-                        (args.stereo_match_window is not None, "--stereo-match-window")):
+                        (args.stereo_match_window is not None, "--stereo-match-window"),
+                        (args.stereo_depth_sampling is not None, "--stereo-depth-sampling")):
         if given and (args.method != "stereo-egomotion" or args.stereo_depth != "matching"):
             raise CliError(f"{flag} applies to --method stereo-egomotion --stereo-depth matching")
     if args.stereo_right_weight is not None and not (math.isfinite(args.stereo_right_weight)

@@ -60,6 +60,11 @@ def test_floor_with_the_right_window_and_another_objective(seq):
     assert small["windows"] == base["windows"] and not np.allclose(small["from_gt"], base["from_gt"])
     with pytest.raises(ValueError, match="eps must be > 0"):
         pose_loss_floor(seq["data"], seq["gt"], seq["calib_dir"], eps=0.0)
+    # the GT depth read at each event's own pixel (the figures before 2026-12-14) instead of where the GT
+    # flow puts it at the depth frame's time
+    pix = pose_loss_floor(seq["data"], seq["gt"], seq["calib_dir"], dt=4, step=2, min_events=300,
+                          depth_sampling="pixel")
+    assert pix["windows"] == base["windows"] and not np.allclose(pix["from_gt"], base["from_gt"])
 
 
 def test_refine_with_depth_checks_its_depth(seq):

@@ -103,10 +103,12 @@ def test_egomotion_and_stereo_write_velocities_and_depth(sim, tmp_path, capsys):
     left_only = tmp_path / "stereo_left_only.h5"
     rc, _, err = cli(capsys, "solve", sim["data"], "--out", left_only, "--method", "stereo-egomotion", "--calib",
                      sim["calib_dir"], "--no-progress", "--frame-step", 12, "--stereo-right-weight", 0,
-                     "--no-static-depth", "--stereo-match-window", "square")
+                     "--no-static-depth", "--stereo-match-window", "square", "--stereo-depth-sampling", "reference")
     assert rc == 0, err
     settings = read_result(left_only, load_flow=False).attrs["stereo"]
     assert settings["refine_right_weight"] == 0.0 and not settings["static_depth"]
+    assert settings["refine_depth_sampling"] == "reference"
+    assert res.attrs["stereo"]["refine_depth_sampling"] == "pixel"
     assert settings["match_radius"] == [11, 11] and settings["match_shift_window"] == [[11, 11], [17, 17]]
     assert res.attrs["stereo"]["match_shift_window"] == [[1, 11], [17, 17]]
     assert res.attrs["stereo"]["static_depth"]
@@ -157,6 +159,10 @@ def test_bad_input(sim, tmp_path, capsys):
     rc, _, err = cli(capsys, "solve", sim["data"], "--out", out, "--method", "egomotion", "--calib",
                      sim["calib_dir"], "--stereo-match-window", "square", "--no-progress")
     assert rc == 2 and "--stereo-match-window applies to --method stereo-egomotion" in err
+    rc, _, err = cli(capsys, "solve", sim["data"], "--out", out, "--method", "stereo-egomotion", "--calib",
+                     sim["calib_dir"], "--stereo-depth", "scale", "--stereo-depth-sampling", "reference",
+                     "--no-progress")
+    assert rc == 2 and "--stereo-depth-sampling applies to --method stereo-egomotion --stereo-depth matching" in err
     assert not out.exists()
 
 

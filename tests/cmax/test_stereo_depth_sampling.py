@@ -1,0 +1,121 @@
+"""Where the stereo motion refinement reads each event's inverse depth (``refine_depth_sampling``): at its own
+pixel, or where the flow puts it at the depth map's time."""
+
+import numpy as np
+import pytest
+from scipy.ndimage import map_coordinates
+
+from cmax.events import from_arrays
+from cmax.motion_models import rigid_flow_dense
+from cmax.stereo import DEPTH_SAMPLINGS, StereoEgomotionSolver
+from cmax.synthetic import make_texture
+from tests.cmax.test_egomotion import CAM, SHAPE, _angle_deg
+from tests.cmax.test_stereo_right_window import _pair
+
+
+def _bilinear(image, x, y):
+    """Naive bilinear sample with edge clamping, one point at a time."""
+    h, w = image.shape
+    out = np.empty(len(x))
+    for i, (a, b) in enumerate(zip(x, y, strict=True)):
+        a = min(max(a, 0.0), w - 1.0)
+        b = min(max(b, 0.0), h - 1.0)
+        x0, y0 = min(int(np.floor(a)), w - 2), min(int(np.floor(b)), h - 2)
+        fx, fy = a - x0, b - y0
+        out[i] = ((1 - fx) * (1 - fy) * image[y0, x0] + fx * (1 - fy) * image[y0, x0 + 1]
+                  + (1 - fx) * fy * image[y0 + 1, x0] + fx * fy * image[y0 + 1, x0 + 1])
+    return out
+
+
+def test_event_inverse_depth_reads_the_map_where_the_flow_puts_the_event():
+    right_cam, *_ = _pair()
+    rng = np.random.default_rng(3)
+    rho_map = rng.uniform(0.05, 0.5, SHAPE)
+    flow = np.stack([np.full(SHAPE, 40.0), np.full(SHAPE, -20.0)])  # px/s
+    flow[0, :, 100:] = 10.0
+    n = 200
+    x, y = rng.uniform(20, SHAPE[1] - 20, n), rng.uniform(20, SHAPE[0] - 20, n)
+    tau = rng.uniform(0, 1, n)
+    duration, tau_ref = 0.25, 0.3
+    ref = StereoEgomotionSolver(CAM, right_cam, None, refine_depth_sampling="reference")
+    got = ref._event_inverse_depth(rho_map, x, y, tau, duration, flow, tau_ref)
+    fu, fv = _bilinear(flow[0], x, y), _bilinear(flow[1], x, y)
+    dt = (tau_ref - tau) * duration
+    np.testing.assert_allclose(got, _bilinear(rho_map, x + dt * fu, y + dt * fv), rtol=1e-12)
+    at_pixel = _bilinear(rho_map, x, y)
+    assert not np.allclose(got, at_pixel)
+    # without a flow, or with "pixel" (the default), the map is read at the event's own pixel
+    np.testing.assert_allclose(ref._event_inverse_depth(rho_map, x, y, tau, duration, None, tau_ref), at_pixel,
+                               rtol=1e-12)
+    pix = StereoEgomotionSolver(CAM, right_cam, None)
+    assert pix.refine_depth_sampling == "pixel" == DEPTH_SAMPLINGS[0]
+    assert pix.settings()["refine_depth_sampling"] == "pixel"
+    assert ref.settings()["refine_depth_sampling"] == "reference"
+    np.testing.assert_allclose(pix._event_inverse_depth(rho_map, x, y, tau, duration, flow, tau_ref), at_pixel,
+                               rtol=1e-12)
+    with pytest.raises(ValueError, match="refine_depth_sampling"):
+        StereoEgomotionSolver(CAM, right_cam, None, refine_depth_sampling="warped")
+
+
+def _window_from_start(flow, seed=0, contrast=0.2, steps=40):
+    """Events of a texture whose points move with the constant, smooth (2, H, W) field ``flow`` (px per
+    window) of their position at the window's start: a point at q0 is at q0 + s f(q0) at time s, so the field
+    (and the depth behind it) belongs to the start (rendered through the inverse map, by fixed-point rounds).
+    ``tests.cmax.test_egomotion._field_window`` is the other convention: the field of the event's own pixel."""
+    h, w = SHAPE
+    m = 40
+    tex = make_texture((h + 2 * m, w + 2 * m), seed=seed)
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    rng = np.random.default_rng(seed)
+
+    def render(s):
+        x0, y0 = xx, yy
+        for _ in range(8):
+            fu = map_coordinates(flow[0], [y0, x0], order=1, mode="nearest")
+            fv = map_coordinates(flow[1], [y0, x0], order=1, mode="nearest")
+            x0, y0 = xx - s * fu, yy - s * fv
+        return map_coordinates(tex, [y0 + m, x0 + m], order=1, mode="reflect")
+
+    ref = render(0.0) + rng.uniform(-0.5, 0.5, (h, w)) * contrast
+    xs, ys, ts, ps = [], [], [], []
+    for k in range(1, steps + 1):
+        cur = render(k / steps)
+        for sign in (1, -1):
+            hit = sign * (cur - ref) >= contrast
+            iy, ix = np.nonzero(hit)
+            xs.append(ix)
+            ys.append(iy)
+            ts.append(np.full(ix.size, (k - 0.5) / steps))
+            ps.append(np.full(ix.size, sign))
+            ref[hit] += sign * contrast
+    t = np.concatenate(ts)
+    order = np.argsort(t, kind="stable")
+    return from_arrays(np.concatenate(xs)[order], np.concatenate(ys)[order], t[order],
+                       np.concatenate(ps)[order], SHAPE, time_unit="s")
+
+
+@pytest.mark.parametrize("seed", [5, 6])
+def test_reading_the_depth_at_the_start_explains_a_motion_whose_depth_is_the_starts(seed):
+    """A floor-like depth (rho growing down the image) and a camera moving forward: the flow of a point
+    changes along its path, so an event at time s reads, at its own pixel, the depth of another point. With
+    the depth map of the window's start and the true flow, reading it where each event was at the start
+    gives the true motion a lower loss (measured 4.3 / 4.8 % lower on seeds 5 / 6), and the refinement from
+    half the true motion ends near the truth (measured 0.05 / 0.81 deg; 0.87 / 0.59 at the pixel)."""
+    right_cam, *_ = _pair()
+    w_true, v_true = np.zeros(3), np.array([0.0, 0.0, 1.0])
+    yy, _ = np.mgrid[0:SHAPE[0], 0:SHAPE[1]]
+    rho = 0.02 + 0.2 * yy / SHAPE[0]
+    flow = rigid_flow_dense(CAM, w_true, v_true, rho)  # px per window (the window lasts 1 s); up to 26 px
+    events = _window_from_start(flow, seed=seed)
+    theta = np.concatenate([w_true, v_true])
+    at_truth = {}
+    for mode in DEPTH_SAMPLINGS:
+        solver = StereoEgomotionSolver(CAM, right_cam, None, refine_depth_sampling=mode, refine_search_keep=0)
+        win = solver.mono._prepare(events, 0.0, 1.0)
+        fun = solver._rigid_objective(win, rho, solver.refine_max_events, depth_flow=flow, tau_ref=0.0)[0]
+        at_truth[mode] = fun(theta, grad=False)
+    assert at_truth["reference"] < 0.98 * at_truth["pixel"]
+    out = solver.refine_with_depth(events, 0.0, 1.0, rho, 0.5 * w_true, 0.5 * v_true, depth_flow=flow)
+    assert _angle_deg(out[1], v_true) < 2.0
+    with pytest.raises(ValueError, match="depth_flow"):
+        solver.refine_with_depth(events, 0.0, 1.0, rho, w_true, v_true, depth_flow=flow[:, :10])
