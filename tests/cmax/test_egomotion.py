@@ -26,19 +26,31 @@ def _angle_deg(a, b):
     return float(np.degrees(np.arccos(np.clip(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)), -1.0, 1.0))))
 
 
-def _field_window(flow, seed=0, contrast=0.2, steps=40, shift_x=0.0):
+def _field_window(flow, seed=0, contrast=0.2, steps=40, shift_x=0.0, field_at="pixel"):
     """Events on integer pixels of a texture moving with the constant (2, H, W) field ``flow`` (px per
     window, window [0, 1) s): intensity at q and time s is texture(q + (shift_x, 0) - s f(q)) (a
-    right camera of a rectified pair sees the left texture shifted by the disparity ``shift_x``)."""
+    right camera of a rectified pair sees the left texture shifted by the disparity ``shift_x``): the field
+    of the event's own pixel. ``field_at="start"``: the field of the point's position at the window's start
+    instead (a point at q0 is at q0 + s f(q0) at time s; rendered through the inverse map by fixed-point
+    rounds, so ``flow`` should be smooth)."""
     h, w = SHAPE
     m = 40
     tex = make_texture((h + 2 * m, w + 2 * m), seed=seed)
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
     rng = np.random.default_rng(seed)
 
+    def source(s):  # where the texture point seen at each pixel at time s was at the start
+        if field_at == "pixel":
+            return xx - s * flow[0], yy - s * flow[1]
+        x0, y0 = xx, yy
+        for _ in range(8):
+            x0 = xx - s * map_coordinates(flow[0], [y0, x0], order=1, mode="nearest")
+            y0 = yy - s * map_coordinates(flow[1], [y0, x0], order=1, mode="nearest")
+        return x0, y0
+
     def render(s):
-        return map_coordinates(tex, [yy - s * flow[1] + m, xx + shift_x - s * flow[0] + m], order=1,
-                               mode="reflect")
+        x0, y0 = source(s)
+        return map_coordinates(tex, [y0 + m, x0 + shift_x + m], order=1, mode="reflect")
 
     ref = render(0.0) + rng.uniform(-0.5, 0.5, (h, w)) * contrast
     xs, ys, ts, ps = [], [], [], []

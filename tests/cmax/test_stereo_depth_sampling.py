@@ -3,13 +3,10 @@ pixel, or where the flow puts it at the depth map's time."""
 
 import numpy as np
 import pytest
-from scipy.ndimage import map_coordinates
 
-from cmax.events import from_arrays
 from cmax.motion_models import rigid_flow_dense
 from cmax.stereo import DEPTH_SAMPLINGS, StereoEgomotionSolver
-from cmax.synthetic import make_texture
-from tests.cmax.test_egomotion import CAM, SHAPE, _angle_deg
+from tests.cmax.test_egomotion import CAM, SHAPE, _angle_deg, _field_window
 from tests.cmax.test_stereo_right_window import _pair
 
 
@@ -57,43 +54,6 @@ def test_event_inverse_depth_reads_the_map_where_the_flow_puts_the_event():
         StereoEgomotionSolver(CAM, right_cam, None, refine_depth_sampling="warped")
 
 
-def _window_from_start(flow, seed=0, contrast=0.2, steps=40):
-    """Events of a texture whose points move with the constant, smooth (2, H, W) field ``flow`` (px per
-    window) of their position at the window's start: a point at q0 is at q0 + s f(q0) at time s, so the field
-    (and the depth behind it) belongs to the start (rendered through the inverse map, by fixed-point rounds).
-    ``tests.cmax.test_egomotion._field_window`` is the other convention: the field of the event's own pixel."""
-    h, w = SHAPE
-    m = 40
-    tex = make_texture((h + 2 * m, w + 2 * m), seed=seed)
-    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
-    rng = np.random.default_rng(seed)
-
-    def render(s):
-        x0, y0 = xx, yy
-        for _ in range(8):
-            fu = map_coordinates(flow[0], [y0, x0], order=1, mode="nearest")
-            fv = map_coordinates(flow[1], [y0, x0], order=1, mode="nearest")
-            x0, y0 = xx - s * fu, yy - s * fv
-        return map_coordinates(tex, [y0 + m, x0 + m], order=1, mode="reflect")
-
-    ref = render(0.0) + rng.uniform(-0.5, 0.5, (h, w)) * contrast
-    xs, ys, ts, ps = [], [], [], []
-    for k in range(1, steps + 1):
-        cur = render(k / steps)
-        for sign in (1, -1):
-            hit = sign * (cur - ref) >= contrast
-            iy, ix = np.nonzero(hit)
-            xs.append(ix)
-            ys.append(iy)
-            ts.append(np.full(ix.size, (k - 0.5) / steps))
-            ps.append(np.full(ix.size, sign))
-            ref[hit] += sign * contrast
-    t = np.concatenate(ts)
-    order = np.argsort(t, kind="stable")
-    return from_arrays(np.concatenate(xs)[order], np.concatenate(ys)[order], t[order],
-                       np.concatenate(ps)[order], SHAPE, time_unit="s")
-
-
 @pytest.mark.parametrize("seed", [5, 6])
 def test_reading_the_depth_at_the_start_explains_a_motion_whose_depth_is_the_starts(seed):
     """A floor-like depth (rho growing down the image) and a camera moving forward: the flow of a point
@@ -106,7 +66,7 @@ def test_reading_the_depth_at_the_start_explains_a_motion_whose_depth_is_the_sta
     yy, _ = np.mgrid[0:SHAPE[0], 0:SHAPE[1]]
     rho = 0.02 + 0.2 * yy / SHAPE[0]
     flow = rigid_flow_dense(CAM, w_true, v_true, rho)  # px per window (the window lasts 1 s); up to 26 px
-    events = _window_from_start(flow, seed=seed)
+    events = _field_window(flow, seed=seed, field_at="start")
     theta = np.concatenate([w_true, v_true])
     at_truth = {}
     for mode in DEPTH_SAMPLINGS:
