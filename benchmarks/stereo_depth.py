@@ -5,7 +5,8 @@ Usage::
     python benchmarks/stereo_depth.py [--out DIR] [--duration 2] [--seed 1]
                                       [--cases indoor_flying:4 indoor_flying:1 outdoor_driving:1]
                                       [--min-window-events N] [--smooth-velocity SIGMA_S]
-                                      [--methods matching scale] [--stereo-depth-sampling reference|pixel]
+                                      [--methods matching scale] [--stereo-depth-sampling pixel|reference]
+                                      [--smooth-refine]
                                       [--set FIELD=VALUE ...] [--tag TAG]
 
 For each case ``SCENE:DT`` it simulates ``SCENE`` (``cmax simulate``, both cameras, full DAVIS 346
@@ -21,8 +22,9 @@ tool, not a speed benchmark). ``--min-window-events N``: the solves get ``cmax s
 name (a window with fewer events is solved on the N events centred on it; its depth is scored at its
 own events, as always); their files are named ``..._mweN.h5``. ``--methods``: only these depth methods.
 ``--set``: ``cmax solve``'s (any solver setting, recorded in the files); ``--stereo-depth-sampling``:
-``cmax solve``'s, for the matching method (default: its default); ``--tag``: added to the files' names, to
-keep a variant's files apart from the default's.
+``cmax solve``'s, for the matching method (default: its default); ``--smooth-refine`` (with
+``--smooth-velocity``): ``cmax solve``'s, for the matching method, the files named ``..._svS_sr...``;
+``--tag``: added to the files' names, to keep a variant's files apart from the default's.
 """
 
 from __future__ import annotations
@@ -73,15 +75,22 @@ def main(argv=None) -> int:
                         "matching's windows when it runs, else on the first method's)")
     p.add_argument("--stereo-depth-sampling", choices=DEPTH_SAMPLINGS, default=None,
                    help="cmax solve's option of that name, for the matching method (default: its default)")
+    p.add_argument("--smooth-refine", action="store_true",
+                   help="cmax solve's option of that name (needs --smooth-velocity), for the matching method")
     add_variant_options(p)
     args = p.parse_args(argv)
     extra, tag = variant(args)
+    if args.smooth_refine:
+        if args.smooth_velocity is None:
+            raise SystemExit("--smooth-refine needs --smooth-velocity")
+        tag = tag.replace(f"_sv{args.smooth_velocity:g}", f"_sv{args.smooth_velocity:g}_sr")
     methods = list(dict.fromkeys(args.methods))
 
     def sampling(method):
-        if args.stereo_depth_sampling is None or method != "matching":
+        if method != "matching":
             return []
-        return ["--stereo-depth-sampling", args.stereo_depth_sampling]
+        return ((["--stereo-depth-sampling", args.stereo_depth_sampling] if args.stereo_depth_sampling else [])
+                + (["--smooth-refine"] if args.smooth_refine else []))
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

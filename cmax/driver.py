@@ -67,9 +67,12 @@ __all__ = [
     "InMemorySource",
     "RunReport",
     "Window",
+    "as_windows",
     "parts_dir_for",
     "result_to_record",
     "run_windows",
+    "solve_range",
+    "solve_span",
     "solve_window",
     "windows_by_count",
     "windows_by_time",
@@ -204,6 +207,24 @@ def _flagged(window: Window, sensor_size, status: str, num_events: int, seconds:
                         int(window.e0), int(window.e1), {})
 
 
+def solve_range(e0: int, e1: int, num_events: int, min_window_events: int = 0) -> tuple[int, int]:
+    """The event range ``[e0, e1)`` a window of the events ``[e0, e1)`` is solved on: its own, or with
+    ``min_window_events`` > 0 and fewer events than that, the ``min_window_events`` events centred on it
+    (kept inside the source's ``num_events``; its own where the source holds fewer)."""
+    e0, e1 = int(e0), int(e1)
+    if e1 - e0 < min_window_events <= num_events:
+        mid = (e0 + e1) // 2
+        e0 = min(max(0, mid - min_window_events // 2), num_events - min_window_events)
+        e1 = e0 + min_window_events
+    return e0, e1
+
+
+def solve_span(t0_s: float, t1_s: float, events_t: np.ndarray) -> tuple[float, float]:
+    """The time span a window ``[t0_s, t1_s)`` is solved over when it is solved on the events of a longer
+    range (:func:`solve_range`), whose times are ``events_t``: the window's span widened to hold them."""
+    return (min(float(t0_s), float(events_t[0])), max(float(t1_s), float(np.nextafter(events_t[-1], np.inf))))
+
+
 def solve_window(solver: Callable, source: EventSource, window: Window, sensor_size: tuple[int, int],
                  min_events: int = 1, min_window_events: int = 0) -> WindowRecord:
     """Solve one window (or flag it); see the module docstring for the statuses.
@@ -224,13 +245,9 @@ def solve_window(solver: Callable, source: EventSource, window: Window, sensor_s
         return _flagged(window, sensor_size, "zero_duration", n, time.perf_counter() - start)
     if n < min_events:
         return _flagged(window, sensor_size, "too_few_events", n, time.perf_counter() - start)
-    e0, e1 = int(window.e0), int(window.e1)
     t0_s, t1_s = float(window.t0_s), float(window.t1_s)
-    if n < min_window_events <= source.num_events:
-        mid = (e0 + e1) // 2
-        e0 = min(max(0, mid - min_window_events // 2), source.num_events - min_window_events)
-        e1 = e0 + min_window_events
-        n = e1 - e0
+    e0, e1 = solve_range(window.e0, window.e1, source.num_events, min_window_events)
+    n = e1 - e0
     try:
         events = source.events(e0, e1)
         if events.sensor_size is None:
@@ -251,8 +268,7 @@ def solve_window(solver: Callable, source: EventSource, window: Window, sensor_s
     if events.t[-1] == events.t[0]:
         return _flagged(window, sensor_size, "zero_duration", n, time.perf_counter() - start)
     if (e0, e1) != (int(window.e0), int(window.e1)):  # solved over the events' own time span
-        t0_s = min(t0_s, float(events.t[0]))
-        t1_s = max(t1_s, float(np.nextafter(events.t[-1], np.inf)))
+        t0_s, t1_s = solve_span(t0_s, t1_s, events.t)
     # a solver whose output refers to a time (the stereo solver's matched depth) is told the window's own
     # start when it is solved on a longer span
     reference = ({"reference_t0_s": float(window.t0_s)}
@@ -354,7 +370,9 @@ class RunReport:
     wall_seconds: float
 
 
-def _as_windows(windows) -> list[Window]:
+def as_windows(windows) -> list[Window]:
+    """:class:`Window` objects of ``windows`` (Window objects or ``(t0_s, t1_s, e0, e1)`` tuples; DriverError
+    naming a bad one)."""
     out = []
     for i, w in enumerate(windows):
         if not isinstance(w, Window):
@@ -443,7 +461,7 @@ def run_windows(solver: Callable, source: EventSource, windows, out: str | os.Pa
     if tuple(source.sensor_size) != sensor_size:
         raise DriverError(f"sensor size {sensor_size[0]}x{sensor_size[1]} (H x W) does not match the input's "
                           f"{source.sensor_size[0]}x{source.sensor_size[1]}")
-    windows = _as_windows(windows)
+    windows = as_windows(windows)
     n_events = int(source.num_events)
     for i, w in enumerate(windows):
         if not (np.isfinite(w.t0_s) and np.isfinite(w.t1_s)):

@@ -394,11 +394,18 @@ def read_result(path: str | os.PathLike, load_flow: bool = True, extras=None) ->
         raise ResultFileError(f"{path}: cannot read (truncated or corrupt): {exc}") from exc
 
 
-def update_result(path: str | os.PathLike, extras: dict | None = None, attrs: dict | None = None) -> Path:
+#: The standard per-window arrays :func:`update_result` may rewrite window by window.
+UPDATABLE_ROWS = ("flow_px_per_s", "loss_after")
+
+
+def update_result(path: str | os.PathLike, extras: dict | None = None, attrs: dict | None = None,
+                  rows: dict | None = None) -> Path:
     """Replace or add per-window extra arrays (``{name: (K, ...) array}``) and settings (merged into the
     file's ``attrs_json`` and flat attributes) of the result file ``path`` without reading its flow: a
-    copy of the file is changed and moved into place (atomic). ResultFileError naming the file and key
-    for a reserved name or an array of another K."""
+    copy of the file is changed and moved into place (atomic). ``rows``: ``{key: {k: value}}``, windows
+    ``k`` of the standard arrays of :data:`UPDATABLE_ROWS` replaced (one window's flow at a time).
+    ResultFileError naming the file and key for a reserved name, an array of another K, or a row of
+    another shape or outside the file."""
     path = Path(path)
     _open(path).close()
     tmp = make_temp(path)
@@ -406,6 +413,16 @@ def update_result(path: str | os.PathLike, extras: dict | None = None, attrs: di
         shutil.copyfile(path, tmp)
         with h5py.File(tmp, "r+") as f:
             k = int(f["t0_s"].shape[0])
+            for key, values in (rows or {}).items():
+                if key not in UPDATABLE_ROWS:
+                    raise ResultFileError(f"{path}: {key!r} cannot be rewritten by window (only {UPDATABLE_ROWS})")
+                ds = f[key]
+                for j, value in values.items():
+                    value = np.asarray(value, dtype=ds.dtype)
+                    if not 0 <= int(j) < k or value.shape != ds.shape[1:]:
+                        raise ResultFileError(f"{path}: {key}: window {j} of shape {value.shape}; the file has "
+                                              f"{k} windows of shape {ds.shape[1:]}")
+                    ds[int(j)] = value
             keys = set(json.loads(f.attrs["extra_keys"])) if "extra_keys" in f.attrs else set()
             for name, value in (extras or {}).items():
                 value = np.asarray(value)

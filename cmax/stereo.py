@@ -559,6 +559,32 @@ class StereoEgomotionSolver:
         return self._refine_motion(events, float(t0_s), float(t1_s) - float(t0_s), rho, omega, vel, search,
                                    right_events, depth_flow, float(tau_ref))
 
+    def refine_window(self, events: Events, t0_s: float, t1_s: float, inverse_depth, omega, vel,
+                      reference_t0_s: float | None = None, depth_flow=None):
+        """One window's motion refined again on its own timestamp loss (left and right windows, the right
+        events read from ``right_source``), its matched ``inverse_depth`` (H, W; 1/m, the depth at
+        ``reference_t0_s``, default ``t0_s``) held fixed, from ``(omega, vel)`` (rad/s, m/s), without the
+        direction search: ``(w, v, loss_after, flow_px_per_s (2, H, W) float32)``, the loss scored as the
+        solver's ``loss_after``; None where the start is already the lowest point found or the window cannot
+        be refined (too few events in either camera). ``depth_flow``: as :meth:`refine_with_depth`'s (used
+        with ``refine_depth_sampling="reference"``). :func:`cmax.velocity_smoothing.smooth_result_velocities`
+        uses it to refine each window from its neighbours' mean velocity."""
+        ref = float(t0_s) if reference_t0_s is None else float(reference_t0_s)
+        duration = float(t1_s) - float(t0_s)
+        if not (duration > 0 and float(t0_s) <= ref <= float(t1_s)):
+            raise ValueError(f"reference_t0_s {reference_t0_s!r} is outside the window [{t0_s!r}, {t1_s!r}]")
+        right = self._right_events(t0_s, t1_s)
+        self.right.check_sensor_size(right.sensor_size)
+        if len(right) < max(1, self.config.min_events):
+            return None
+        out = self.refine_with_depth(events, t0_s, t1_s, inverse_depth, omega, vel, right_events=right,
+                                     depth_flow=depth_flow, tau_ref=(ref - float(t0_s)) / duration)
+        if out is None:
+            return None
+        w, v, loss_after = out
+        flow = self.mono._dense().flow(w, v, np.asarray(inverse_depth, np.float64), dtype=np.float32)
+        return w, v, loss_after, flow
+
     def right_inverse_depth(self, inverse_depth: np.ndarray) -> np.ndarray:
         """The right camera's inverse depth (H, W; 1/m) of the left camera's dense ``inverse_depth``: each
         left pixel moved to its right pixel ``x - (cx_l - cx_r) - fx b rho`` (rounded; the nearest point

@@ -17,6 +17,18 @@ window's own solve).
 ``linear_velocity`` becomes the smoothed one, and the solver's own per-window velocities are kept as
 ``linear_velocity_per_window`` (a second call smooths those again, not the smoothed ones), and the
 sigma in the attribute ``post_processing``, which a ``--resume`` of the run does not compare.
+
+**Refined from the mean** (``refine``; ``cmax solve --smooth-velocity SIGMA --smooth-refine``, the stereo
+method): the mean is then only a start. Each ``ok`` window's motion is refined again on its own timestamp
+loss, its matched depth held fixed, from its own rotation and its neighbours' mean velocity
+(:meth:`cmax.stereo.StereoEgomotionSolver.refine_window`), and the answer is kept where its loss is at most
+``max_loss_increase`` (2 %) above the window's own solution's. Each window's motion is then again a minimum
+of its own loss, and its flow is that motion's, but the neighbours choose which of the loss's nearly
+equal minima (the direction is poorly determined by one window) it ends in. The rotation, the loss and the
+flow of the refined windows change too; the solver's own are kept as ``angular_velocity_per_window`` and
+``loss_after_per_window`` (the flow is overwritten), and ``smoothing_refined`` (K,) says which windows took
+the refined motion (1), kept their own (0) or were not ``ok`` (-1). Measured on the 12 stereo cases of
+``benchmarks/stereo_depth.py`` (``benchmarks/README.md``): better than each window's own answer in all 12.
 """
 
 from __future__ import annotations
@@ -25,14 +37,25 @@ import os
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from .driver import POST_PROCESSING_KEY
 from .result_file import read_result, update_result
 
-__all__ = ["RAW_KEY", "smooth_result_velocities", "smooth_velocities"]
+__all__ = ["LOSS_RAW_KEY", "RAW_KEY", "REFINED_KEY", "ROTATION_RAW_KEY", "smooth_result_velocities",
+           "smooth_velocities"]
 
 RAW_KEY = "linear_velocity_per_window"
 """Result-file key of the solver's own per-window linear velocities, beside the smoothed ones."""
+
+ROTATION_RAW_KEY = "angular_velocity_per_window"
+"""With ``refine``: the solver's own per-window angular velocities (the refinement changes them)."""
+
+LOSS_RAW_KEY = "loss_after_per_window"
+"""With ``refine``: the solver's own per-window ``loss_after``."""
+
+REFINED_KEY = "smoothing_refined"
+"""With ``refine``: per window 1 (the refined motion kept), 0 (its own kept) or -1 (not ``ok``)."""
 
 
 def smooth_velocities(t_s, velocity, ok, sigma_s: float, *, unit: bool = False) -> np.ndarray:
@@ -61,25 +84,68 @@ def smooth_velocities(t_s, velocity, ok, sigma_s: float, *, unit: bool = False) 
     return out
 
 
-def smooth_result_velocities(path: str | os.PathLike, sigma_s: float, *, unit: bool | None = None) -> Path:
+def smooth_result_velocities(path: str | os.PathLike, sigma_s: float, *, unit: bool | None = None, refine=None,
+                             max_loss_increase: float = 0.02, progress: bool = False) -> Path:
     """Smooth the ``linear_velocity`` of the result file ``path`` in place (atomically, without reading its
     flow or depth: :func:`cmax.result_file.update_result`; module docstring).
 
     The windows' centres are ``(t0_s + t1_s) / 2``; ``unit`` (default: from the file's
     ``linear_velocity_unit`` attribute, a monocular "unit vector") renormalises. The sigma is recorded in
-    the attribute ``post_processing`` (``{"velocity_smoothing_sigma_s": sigma}``) once applied. Raises
-    ValueError for a file without ``linear_velocity`` (the rotation and patch methods, or a run in which
-    no window was solved)."""
+    the attribute ``post_processing`` (``{"velocity_smoothing_sigma_s": sigma}``) once applied.
+
+    ``refine``: None, or ``refine(k, omega, velocity) -> (w, v, loss_after, flow) | None`` (rad/s, m/s) that
+    refines window ``k`` from that start (:meth:`cmax.stereo.StereoEgomotionSolver.refine_window`): each
+    ``ok`` window is refined from its own rotation and the mean velocity, and the answer kept where its
+    ``loss_after`` is at most ``max_loss_increase`` (relative) above the window's own (module docstring);
+    ``progress``: a bar over those windows. Recorded as ``velocity_smoothing_refined`` and
+    ``velocity_smoothing_max_loss_increase`` in ``post_processing``.
+
+    Raises ValueError for a file without ``linear_velocity`` (the rotation and patch methods, or a run in
+    which no window was solved), ``refine`` on unit (monocular) velocities, and a file already refined
+    from its neighbours' mean with other settings, or smoothed without ``refine`` after that (its
+    rotations and flows were changed: solve it again)."""
     path = Path(path)
-    result = read_result(path, load_flow=False, extras=("linear_velocity", RAW_KEY))
+    keys = ("linear_velocity", "angular_velocity_rad_per_s", RAW_KEY, ROTATION_RAW_KEY, LOSS_RAW_KEY)
+    result = read_result(path, load_flow=False, extras=keys)
     raw = result.extras.get(RAW_KEY, result.extras.get("linear_velocity"))
     if raw is None:
         raise ValueError(f"{path}: no linear_velocity to smooth (the rotation and patch methods have none, and "
                          "an egomotion run has none where no window was solved)")
     if unit is None:
         unit = str(result.attrs.get("linear_velocity_unit", "")).startswith("unit vector")
+    if refine is not None and unit:
+        raise ValueError(f"{path}: refining from the neighbours' mean needs metric velocities (the stereo method); "
+                         "these are unit directions")
+    if not max_loss_increase >= 0:
+        raise ValueError(f"max_loss_increase must be >= 0, got {max_loss_increase}")
+    old = result.attrs.get(POST_PROCESSING_KEY, {})
+    settings = {"velocity_smoothing_sigma_s": float(sigma_s)}
+    if refine is not None:
+        settings.update(velocity_smoothing_refined=True, velocity_smoothing_max_loss_increase=float(max_loss_increase))
+    if old.get("velocity_smoothing_refined") and (refine is None or any(old.get(key) != value
+                                                                        for key, value in settings.items())):
+        raise ValueError(f"{path}: its windows were already refined from their neighbours' mean velocity (sigma "
+                         f"{old.get('velocity_smoothing_sigma_s')} s), which changed their rotations and flows; "
+                         "solve it again (--overwrite) to smooth it otherwise")
     t_mid = 0.5 * (np.asarray(result.t0_s) + np.asarray(result.t1_s))
     smoothed = smooth_velocities(t_mid, raw, result.ok, sigma_s, unit=unit)
-    post = {**result.attrs.get(POST_PROCESSING_KEY, {}), "velocity_smoothing_sigma_s": float(sigma_s)}
-    return update_result(path, {RAW_KEY: np.asarray(raw, dtype=np.float64), "linear_velocity": smoothed},
-                         {POST_PROCESSING_KEY: post})
+    post = {**old, **settings}
+    extras = {RAW_KEY: np.asarray(raw, dtype=np.float64), "linear_velocity": smoothed}
+    rows = None
+    if refine is not None:
+        omega_raw = result.extras.get(ROTATION_RAW_KEY, result.extras.get("angular_velocity_rad_per_s"))
+        loss_raw = np.asarray(result.extras.get(LOSS_RAW_KEY, result.loss_after), dtype=np.float64)
+        omega, velocity = np.array(omega_raw, dtype=np.float64), np.array(raw, dtype=np.float64)
+        flags = np.where(result.ok, 0, -1).astype(np.int8)
+        rows = {"flow_px_per_s": {}, "loss_after": {}}
+        for k in tqdm(np.flatnonzero(result.ok), disable=not progress, desc="refine from neighbours",
+                      unit="window", dynamic_ncols=True):
+            out = refine(int(k), omega[k], smoothed[k])
+            if out is None or not out[2] <= loss_raw[k] * (1.0 + max_loss_increase):
+                continue
+            omega[k], velocity[k] = out[0], out[1]
+            rows["flow_px_per_s"][int(k)], rows["loss_after"][int(k)] = out[3], float(out[2])
+            flags[k] = 1
+        extras.update({ROTATION_RAW_KEY: np.asarray(omega_raw, dtype=np.float64), LOSS_RAW_KEY: loss_raw,
+                       "linear_velocity": velocity, "angular_velocity_rad_per_s": omega, REFINED_KEY: flags})
+    return update_result(path, extras, {POST_PROCESSING_KEY: post}, rows=rows)

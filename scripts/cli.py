@@ -135,6 +135,11 @@ def _add_solve(p: argparse.ArgumentParser) -> None:
                         "weighted mean (sigma SIGMA_S seconds, e.g. 0.1) over the ok windows around it "
                         "(cmax.velocity_smoothing; the solver's own kept as linear_velocity_per_window; the "
                         "rotation, flow and depth are each window's own); default off")
+    p.add_argument("--smooth-refine", action="store_true",
+                   help="with --smooth-velocity, stereo-egomotion (matching): the mean is only a start; each ok "
+                        "window's motion is refined again on its own loss from it (its matched depth fixed) and "
+                        "kept where that loss is at most 2 %% above its own solution's; the rotation, loss and "
+                        "flow of those windows change too (cmax.velocity_smoothing)")
     p.add_argument("--rigid-init", choices=RIGID_INITS, default=None,
                    help="start of the 6-DoF solve (egomotion methods): flow (default: a rigid fit to the "
                         "window's patch flow) or sweep (the rotation solve, then a plane sweep)")
@@ -340,6 +345,15 @@ def _check_solve_args(args) -> None:
                            "linear velocity)")
         if not (math.isfinite(args.smooth_velocity) and args.smooth_velocity > 0):
             raise CliError(f"--smooth-velocity must be a positive number of seconds, got {args.smooth_velocity}")
+    if args.smooth_refine:
+        if args.smooth_velocity is None:
+            raise CliError("--smooth-refine needs --smooth-velocity SIGMA_S (the mean it starts from)")
+        if args.method != "stereo-egomotion" or args.stereo_depth != "matching":
+            raise CliError("--smooth-refine applies to --method stereo-egomotion --stereo-depth matching (the "
+                           "monocular velocities are directions only)")
+        if args.rectify or args.flicker_filter:
+            raise CliError("--smooth-refine does not combine with " + ("--rectify" if args.rectify else
+                                                                       "--flicker-filter"))
     if args.stereo_depth != "matching" and args.method != "stereo-egomotion":
         raise CliError("--stereo-depth applies to --method stereo-egomotion")
     for given, flag in ((args.stereo_right_weight is not None, "--stereo-right-weight"),
@@ -412,6 +426,30 @@ def _open_input(args):
                    f"got {str(path)!r}")
 
 
+def _neighbour_refiner(solver, source, windows, path, min_window_events: int):
+    """``refine(k, omega, velocity)`` for :func:`cmax.velocity_smoothing.smooth_result_velocities`: window
+    ``k`` of the finished run ``path`` refined by the stereo ``solver`` from that start, on the events the
+    run solved it on (:func:`cmax.driver.solve_range`) and its matched depth from the file."""
+    from cmax.driver import as_windows, solve_range, solve_span
+    from cmax.result_file import read_window_array
+
+    windows = as_windows(windows)
+
+    def refine(k: int, omega, velocity):
+        win = windows[k]
+        e0, e1 = solve_range(win.e0, win.e1, source.num_events, min_window_events)
+        events = source.events(e0, e1)
+        t0_s, t1_s = float(win.t0_s), float(win.t1_s)
+        if (e0, e1) != (int(win.e0), int(win.e1)):
+            t0_s, t1_s = solve_span(t0_s, t1_s, events.t)
+        rho = read_window_array(path, "inverse_depth", k)
+        flow = read_window_array(path, "flow_px_per_s", k) if solver.refine_depth_sampling == "reference" else None
+        return solver.refine_window(events, t0_s, t1_s, rho, omega, velocity, reference_t0_s=float(win.t0_s),
+                                    depth_flow=flow)
+
+    return refine
+
+
 def _run_solve(args) -> int:
     _check_solve_args(args)
     source, windows, input_attrs, note = _open_input(args)
@@ -436,6 +474,8 @@ def _run_solve(args) -> int:
              "min_window_events": int(args.min_window_events), **input_attrs}
     if args.smooth_velocity is not None:  # a setting of the run (resume compares it), applied once all are solved
         attrs["smooth_velocity_requested_s"] = float(args.smooth_velocity)
+        if args.smooth_refine:
+            attrs["smooth_refine_requested"] = True
     report = run_windows(solver, source, windows, args.out, jobs=args.jobs, resume=args.resume,
                          overwrite=args.overwrite, progress=not args.no_progress,
                          min_events=min_events, attrs=attrs,
@@ -444,7 +484,13 @@ def _run_solve(args) -> int:
         from cmax.velocity_smoothing import smooth_result_velocities
 
         if "linear_velocity" in read_result(report.path, load_flow=False, extras=("linear_velocity",)).extras:
-            smooth_result_velocities(report.path, args.smooth_velocity)
+            refine = (_neighbour_refiner(solver, source, windows, report.path, int(args.min_window_events))
+                      if args.smooth_refine else None)
+            try:
+                smooth_result_velocities(report.path, args.smooth_velocity, refine=refine,
+                                         progress=not args.no_progress)
+            except ValueError as exc:
+                raise CliError(str(exc)) from exc
         else:
             print("cmax: note: no window has a linear velocity (none was solved): nothing to smooth", file=sys.stderr)
     result = read_result(report.path, load_flow=args.figure is not None)

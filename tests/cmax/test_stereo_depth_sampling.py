@@ -79,3 +79,20 @@ def test_reading_the_depth_at_the_start_explains_a_motion_whose_depth_is_the_sta
     assert _angle_deg(out[1], v_true) < 2.0
     with pytest.raises(ValueError, match="depth_flow"):
         solver.refine_with_depth(events, 0.0, 1.0, rho, w_true, v_true, depth_flow=flow[:, :10])
+
+
+def test_refine_window_reads_the_right_window_itself_and_returns_the_rigid_flow():
+    """:meth:`StereoEgomotionSolver.refine_window` (the refinement of ``--smooth-refine``): the right events
+    from ``right_source``, the answer's dense flow the rigid flow of that motion and the depth."""
+    right_cam, w_true, v_true, rho, left, right = _pair()
+    solver = StereoEgomotionSolver(CAM, right_cam, right, refine_search_keep=0)
+    w, v, loss, flow = solver.refine_window(left, 0.0, 1.0, rho, np.zeros(3), 0.5 * v_true)
+    assert _angle_deg(v, v_true) < 4.0 and np.isfinite(loss) and flow.dtype == np.float32
+    np.testing.assert_allclose(flow, rigid_flow_dense(CAM, w, v, rho).astype(np.float32), rtol=1e-6, atol=1e-4)
+    # the same as refine_with_depth given the right window
+    same = solver.refine_with_depth(left, 0.0, 1.0, rho, np.zeros(3), 0.5 * v_true, right_events=right)
+    np.testing.assert_allclose(same[1], v)
+    empty = StereoEgomotionSolver(CAM, right_cam, right.slice_time(5.0, 6.0), refine_search_keep=0)
+    assert empty.refine_window(left, 0.0, 1.0, rho, np.zeros(3), 0.5 * v_true) is None
+    with pytest.raises(ValueError, match="reference_t0_s"):
+        solver.refine_window(left, 0.0, 1.0, rho, np.zeros(3), v_true, reference_t0_s=2.0)

@@ -116,3 +116,78 @@ def test_update_result_checks_names_and_window_counts(tmp_path):
     np.testing.assert_array_equal(r.extras["x"], np.arange(6.0))
     assert r.attrs["note"] == {"a": 1} and r.attrs["linear_velocity_unit"] == "m/s"
     assert read_result(path, load_flow=False, extras=("x",)).extras.keys() == {"x"}
+
+
+def test_update_result_rewrites_single_windows_of_flow_and_loss(tmp_path):
+    path, res = _result(tmp_path / "r.h5")
+    flow = np.full((2, 4, 5), 7.0, np.float32)
+    update_result(path, rows={"flow_px_per_s": {2: flow}, "loss_after": {2: 0.125, 4: 0.25}})
+    r = read_result(path)
+    np.testing.assert_array_equal(r.flow_px_per_s[2], flow)
+    np.testing.assert_array_equal(np.delete(r.flow_px_per_s, 2, axis=0), np.delete(res.flow_px_per_s, 2, axis=0))
+    np.testing.assert_array_equal(r.loss_after, [0.5, 0.5, 0.125, 0.5, 0.25, 0.5])
+    before = path.read_bytes()
+    with pytest.raises(ResultFileError, match="cannot be rewritten by window"):
+        update_result(path, rows={"status": {0: "ok"}})
+    with pytest.raises(ResultFileError, match=r"window 1 of shape \(2, 4\)"):
+        update_result(path, rows={"flow_px_per_s": {1: np.zeros((2, 4))}})
+    with pytest.raises(ResultFileError, match="window 6 of shape"):
+        update_result(path, rows={"loss_after": {6: 1.0}})
+    assert path.read_bytes() == before and not list(tmp_path.glob(".*.tmp"))
+
+
+def test_refined_from_the_mean_keeps_a_window_only_within_the_loss_tolerance(tmp_path):
+    """``refine``: each ok window is refined from (its own rotation, the mean velocity); the answer replaces
+    the window's motion, loss and flow only where its loss is at most 2 % above the window's own (0.5)."""
+    path, res = _result(tmp_path / "r.h5")
+    v, w = res.extras["linear_velocity"], res.extras["angular_velocity_rad_per_s"]
+    mean = smooth_velocities(0.5 * (res.t0_s + res.t1_s), v, res.ok, 0.1)
+    calls = []
+    losses = {0: 0.4, 1: 0.509, 2: 0.511, 3: None}  # 3: no lower point from the start; 4: the default below
+
+    def refine(k, omega, velocity):
+        calls.append(k)
+        np.testing.assert_array_equal(omega, w[k])  # its own rotation ...
+        np.testing.assert_allclose(velocity, mean[k])  # ... and the neighbours' mean velocity
+        loss = losses.get(k, 0.45)
+        if loss is None:
+            return None
+        return omega + 1.0, velocity * 2.0, loss, np.full((2, 4, 5), float(k), np.float32)
+
+    smooth_result_velocities(path, 0.1, refine=refine)
+    assert calls == [0, 1, 2, 3, 4]  # the ok windows (the last is no_motion)
+    r = read_result(path)
+    kept = np.array([1, 1, 0, 0, 1, -1])
+    np.testing.assert_array_equal(r.extras["smoothing_refined"], kept)
+    took = kept == 1
+    np.testing.assert_allclose(r.extras["linear_velocity"][took], 2.0 * mean[took])
+    np.testing.assert_array_equal(r.extras["linear_velocity"][~took], v[~took])
+    np.testing.assert_allclose(r.extras["angular_velocity_rad_per_s"][took], w[took] + 1.0)
+    np.testing.assert_array_equal(r.extras["angular_velocity_rad_per_s"][~took], w[~took])
+    np.testing.assert_array_equal(r.loss_after, [0.4, 0.509, 0.5, 0.5, 0.45, 0.5])
+    for k in range(6):
+        np.testing.assert_array_equal(r.flow_px_per_s[k], np.full((2, 4, 5), float(k)) if took[k]
+                                      else res.flow_px_per_s[k])
+    np.testing.assert_array_equal(r.extras["angular_velocity_per_window"], w)
+    np.testing.assert_array_equal(r.extras["loss_after_per_window"], res.loss_after)
+    np.testing.assert_array_equal(r.extras[RAW_KEY], v)
+    post = r.attrs["post_processing"]
+    assert post["velocity_smoothing_refined"] and post["velocity_smoothing_max_loss_increase"] == 0.02
+    # again with the same settings: from the solver's own values, the same file contents
+    calls.clear()
+    smooth_result_velocities(path, 0.1, refine=refine)
+    again = read_result(path)
+    assert calls == [0, 1, 2, 3, 4]
+    for key in ("linear_velocity", "angular_velocity_rad_per_s", "smoothing_refined"):
+        np.testing.assert_array_equal(again.extras[key], r.extras[key])
+    np.testing.assert_array_equal(again.flow_px_per_s, r.flow_px_per_s)
+    np.testing.assert_array_equal(again.loss_after, r.loss_after)
+    # other settings, or plain smoothing, would leave the changed rotations and flows behind: refused
+    before = path.read_bytes()
+    for kwargs in ({"refine": refine, "sigma_s": 0.2}, {"sigma_s": 0.1}):
+        with pytest.raises(ValueError, match="already refined from their neighbours' mean"):
+            smooth_result_velocities(path, **kwargs)
+    assert path.read_bytes() == before
+    mono, _ = _result(tmp_path / "m.h5", unit="unit vector (direction only; monocular scale |v| = 1)")
+    with pytest.raises(ValueError, match="needs metric velocities"):
+        smooth_result_velocities(mono, 0.1, refine=refine)

@@ -125,6 +125,51 @@ def test_egomotion_and_stereo_write_velocities_and_depth(sim, tmp_path, capsys):
     assert not np.allclose(res.extras["inverse_depth"][both], res_old.extras["inverse_depth"][both])
 
 
+def test_stereo_smooth_refine(sim, tmp_path, capsys):
+    """``--smooth-velocity S --smooth-refine``: each ok window refined again from its neighbours' mean; the
+    refined windows' flow is their motion's rigid flow on their matched depth, their loss within 2 % of their
+    own; a resume of the finished run gives the same file."""
+    from cmax.camera import PinholeCamera
+    from cmax.motion_models import rigid_flow_dense
+    from eval.calibration import find_camchain, read_camchain
+
+    out = tmp_path / "refined.h5"
+    files = []
+    for again in ((), ("--resume",)):
+        rc, _, err = cli(capsys, "solve", sim["data"], "--out", out, "--method", "stereo-egomotion", "--calib",
+                         sim["calib_dir"], "--no-progress", "--frame-step", 6, "--smooth-velocity", 0.1,
+                         "--smooth-refine", *again)
+        assert rc == 0, err
+        files.append(read_result(out))
+    r = files[0]
+    flags = r.extras["smoothing_refined"]
+    ok = np.array(r.status) == "ok"
+    np.testing.assert_array_equal(flags < 0, ~ok)
+    assert (flags == 1).any()
+    assert r.attrs["post_processing"]["velocity_smoothing_refined"] and r.attrs["smooth_refine_requested"]
+    left = PinholeCamera.from_calibration(read_camchain(find_camchain(sim["calib_dir"])).left)
+    for k in np.flatnonzero(flags == 1):
+        w, v = r.extras["angular_velocity_rad_per_s"][k], r.extras["linear_velocity"][k]
+        np.testing.assert_allclose(r.flow_px_per_s[k], rigid_flow_dense(left, w, v, r.extras["inverse_depth"][k]),
+                                   rtol=1e-5, atol=1e-3)
+        assert r.loss_after[k] <= 1.02 * r.extras["loss_after_per_window"][k]
+    own = flags == 0
+    np.testing.assert_array_equal(r.extras["linear_velocity"][own], r.extras["linear_velocity_per_window"][own])
+    np.testing.assert_array_equal(r.extras["angular_velocity_rad_per_s"][own],
+                                  r.extras["angular_velocity_per_window"][own])
+    for key in ("linear_velocity", "angular_velocity_rad_per_s", "smoothing_refined"):
+        np.testing.assert_array_equal(files[1].extras[key], r.extras[key])
+    np.testing.assert_array_equal(files[1].flow_px_per_s, r.flow_px_per_s)
+    for extra, msg in ((("--method", "stereo-egomotion"), "--smooth-refine needs --smooth-velocity"),
+                       (("--method", "egomotion", "--smooth-velocity", 0.1),
+                        "--smooth-refine applies to --method stereo-egomotion --stereo-depth matching"),
+                       (("--method", "stereo-egomotion", "--smooth-velocity", 0.1, "--flicker-filter"),
+                        "--smooth-refine does not combine with --flicker-filter")):
+        rc, _, err = cli(capsys, "solve", sim["data"], "--out", tmp_path / "bad.h5", "--calib", sim["calib_dir"],
+                         "--no-progress", "--smooth-refine", *extra)
+        assert rc == 2 and msg in err, err
+
+
 def test_bad_input(sim, tmp_path, capsys):
     out = tmp_path / "x.h5"
     rc, _, err = cli(capsys, "solve", sim["data"], "--out", out, "--method", "rotation", "--no-progress")
