@@ -25,12 +25,14 @@ negative variance or mean squared gradient of the image of warped events at the 
 tell a floor of the timestamp loss from one of the data. ``--eps E``: the timestamp loss's ``eps``
 (``T = St / (S1 + eps)``; default the solvers' 0.05, :class:`cmax.egomotion.EgomotionConfig`). An accuracy
 tool, not a speed benchmark: nothing is timed. ``--depth-sampling``: where each event reads the GT depth
-(``StereoEgomotionSolver(refine_depth_sampling=...)``): ``reference`` (the default, as the solver's) at its
+(``StereoEgomotionSolver(refine_depth_sampling=...)``): ``reference`` (this tool's default; the solver's is
+``pixel``) at its
 position at the depth frame's time, moved there by the GT motion's rigid flow (the oracle counterpart of
 the solver's matching flow); ``pixel`` at its own pixel (how every figure before 2026-12-14 11:00 UTC was
 measured). The contrast objectives read it at the pixel.
 
-What ``--eps`` showed (2026-12-14, ``benchmarks/README.md``): the first figure falls with ``eps`` (indoor
+What ``--eps`` showed (2026-12-14, ``benchmarks/README.md``; measured with ``--depth-sampling pixel``, the
+only reading then): the first figure falls with ``eps`` (indoor
 dt = 4, seed 2: 3.81 deg at 0.05, 2.21 at 0.01, 0.84 at 1e-4), but the second rises (4.39, 6.91, 63.9
 deg): with a small ``eps`` the loss is rough, and the refinement stops near wherever it starts. The
 first figure is then a measure of that roughness, not of the loss's bias; read the two together.

@@ -22,8 +22,9 @@ tool, not a speed benchmark). ``--min-window-events N``: the solves get ``cmax s
 name (a window with fewer events is solved on the N events centred on it; its depth is scored at its
 own events, as always); their files are named ``..._mweN.h5``. ``--methods``: only these depth methods.
 ``--set``: ``cmax solve``'s (any solver setting, recorded in the files); ``--stereo-depth-sampling``:
-``cmax solve``'s, for the matching method (default: its default); ``--smooth-refine`` (with
-``--smooth-velocity``): ``cmax solve``'s, for the matching method, the files named ``..._svS_sr...``;
+``cmax solve``'s, for the matching method (default: its default; ``reference`` adds ``_dsref`` to the
+matching files' names); ``--smooth-refine`` (with ``--smooth-velocity``): ``cmax solve``'s, for the
+matching method, the files named ``..._svS_sr...``;
 ``--tag``: added to the files' names, to keep a variant's files apart from the default's.
 """
 
@@ -80,11 +81,21 @@ def main(argv=None) -> int:
     add_variant_options(p)
     args = p.parse_args(argv)
     extra, tag = variant(args)
-    if args.smooth_refine:
-        if args.smooth_velocity is None:
-            raise SystemExit("--smooth-refine needs --smooth-velocity")
-        tag = tag.replace(f"_sv{args.smooth_velocity:g}", f"_sv{args.smooth_velocity:g}_sr")
     methods = list(dict.fromkeys(args.methods))
+    if args.smooth_refine and (args.smooth_velocity is None or "matching" not in methods):
+        raise SystemExit("--smooth-refine needs --smooth-velocity and the matching method")
+
+    def name_tag(method):
+        """The result files' suffix: the matching options named in it, so a variant never overwrites the
+        default's files."""
+        if method != "matching":
+            return tag
+        out = tag
+        if args.smooth_refine:
+            out = out.replace(f"_sv{args.smooth_velocity:g}", f"_sv{args.smooth_velocity:g}_sr")
+        if args.stereo_depth_sampling == "reference":
+            out = "_dsref" + out
+        return out
 
     def sampling(method):
         if method != "matching":
@@ -105,7 +116,7 @@ def main(argv=None) -> int:
         data, gt, calib = sequence(out, scene, args.seed, args.duration)
         errors, arpes, arres, secs, frames = [], [], [], [], []
         for method in methods:
-            pred = out / f"{name}_dt{dt}_{method}{tag}.h5"
+            pred = out / f"{name}_dt{dt}_{method}{name_tag(method)}.h5"
             m, seconds = solve_and_evaluate(data, gt, pred, dt, [
                 "--method", "stereo-egomotion", "--calib", calib, "--frame-step", 4, "--stereo-depth", method,
                 *sampling(method), *extra])
@@ -116,7 +127,7 @@ def main(argv=None) -> int:
             arres.append(m.get("egomotion", {}).get("arre_rad", float("nan")))
         # over the windows the matching solve's depth is scored on (status ok or no_motion_depth)
         first = "matching" if "matching" in methods else methods[0]
-        status = np.array(read_result(out / f"{name}_dt{dt}_{first}{tag}.h5", load_flow=False).status)
+        status = np.array(read_result(out / f"{name}_dt{dt}_{first}{name_tag(first)}.h5", load_flow=False).status)
         ok = np.flatnonzero(np.isin(status, ["ok", NO_MOTION_DEPTH]))
         mean = mean_gt_depth(data, gt, dt, 4, ok) if ok.size else float("nan")
         cells = ([f"{e:.3f} m ({n} windows)" for e, n in zip(errors, frames, strict=True)]

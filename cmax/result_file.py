@@ -398,14 +398,18 @@ def read_result(path: str | os.PathLike, load_flow: bool = True, extras=None) ->
 UPDATABLE_ROWS = ("flow_px_per_s", "loss_after")
 
 
-def update_result(path: str | os.PathLike, extras: dict | None = None, attrs: dict | None = None,
-                  rows: dict | None = None) -> Path:
+def update_result(path: str | os.PathLike, extras=None, attrs: dict | None = None, rows=None) -> Path:
     """Replace or add per-window extra arrays (``{name: (K, ...) array}``) and settings (merged into the
     file's ``attrs_json`` and flat attributes) of the result file ``path`` without reading its flow: a
-    copy of the file is changed and moved into place (atomic). ``rows``: ``{key: {k: value}}``, windows
-    ``k`` of the standard arrays of :data:`UPDATABLE_ROWS` replaced (one window's flow at a time).
-    ResultFileError naming the file and key for a reserved name, an array of another K, or a row of
-    another shape or outside the file."""
+    copy of the file is changed and moved into place (atomic).
+
+    ``rows``: an iterable (a generator, say) of ``(key, k, value)``: window ``k`` of the standard array
+    ``key`` (one of :data:`UPDATABLE_ROWS`) replaced, each written to the copy as it comes (so that no more
+    than one window's flow need be in memory). ``extras`` may be a callable returning the dict, called
+    after ``rows`` is consumed (when the extras depend on what the rows computed).
+
+    ResultFileError naming the file and key for a reserved name, an array of another K, or a row of another
+    shape or outside the file; the file is then left as it was."""
     path = Path(path)
     _open(path).close()
     tmp = make_temp(path)
@@ -413,16 +417,17 @@ def update_result(path: str | os.PathLike, extras: dict | None = None, attrs: di
         shutil.copyfile(path, tmp)
         with h5py.File(tmp, "r+") as f:
             k = int(f["t0_s"].shape[0])
-            for key, values in (rows or {}).items():
+            for key, j, value in (rows or ()):
                 if key not in UPDATABLE_ROWS:
                     raise ResultFileError(f"{path}: {key!r} cannot be rewritten by window (only {UPDATABLE_ROWS})")
                 ds = f[key]
-                for j, value in values.items():
-                    value = np.asarray(value, dtype=ds.dtype)
-                    if not 0 <= int(j) < k or value.shape != ds.shape[1:]:
-                        raise ResultFileError(f"{path}: {key}: window {j} of shape {value.shape}; the file has "
-                                              f"{k} windows of shape {ds.shape[1:]}")
-                    ds[int(j)] = value
+                value = np.asarray(value, dtype=ds.dtype)
+                if not 0 <= int(j) < k or value.shape != ds.shape[1:]:
+                    raise ResultFileError(f"{path}: {key}: window {j} of shape {value.shape}; the file has "
+                                          f"{k} windows of shape {ds.shape[1:]}")
+                ds[int(j)] = value
+            if callable(extras):
+                extras = extras()
             keys = set(json.loads(f.attrs["extra_keys"])) if "extra_keys" in f.attrs else set()
             for name, value in (extras or {}).items():
                 value = np.asarray(value)

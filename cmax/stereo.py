@@ -344,8 +344,9 @@ class StereoEgomotionSolver:
                        refine_search_keep=self.refine_search_keep,
                        refine_search_events=self.refine_search_events,
                        refine_search_separation_deg=self.refine_search_separation_deg,
-                       refine_right_weight=self.refine_right_weight, static_depth=self.static_depth,
-                       refine_depth_sampling=self.refine_depth_sampling)
+                       refine_right_weight=self.refine_right_weight, static_depth=self.static_depth)
+            if self.refine_depth_sampling != "pixel":  # absent at the default: runs made before it resume
+                out["refine_depth_sampling"] = self.refine_depth_sampling
         else:
             out.update(patch_px=self.patch_px, speeds_m_per_s=[float(self.speeds[0]), float(self.speeds[-1]),
                                                                  int(self.speeds.size)])

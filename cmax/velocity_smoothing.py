@@ -27,13 +27,15 @@ of its own loss, and its flow is that motion's, but the neighbours choose which 
 equal minima (the direction is poorly determined by one window) it ends in. The rotation, the loss and the
 flow of the refined windows change too; the solver's own are kept as ``angular_velocity_per_window`` and
 ``loss_after_per_window`` (the flow is overwritten), and ``smoothing_refined`` (K,) says which windows took
-the refined motion (1), kept their own (0) or were not ``ok`` (-1). Measured on the 12 stereo cases of
+the refined motion (1), kept their own (0) or were not ``ok`` (-1). Applying it again with the same
+settings (a resume) changes nothing. Measured on the 12 stereo cases of
 ``benchmarks/stereo_depth.py`` (``benchmarks/README.md``): better than each window's own answer in all 12.
 """
 
 from __future__ import annotations
 
 import os
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -98,14 +100,16 @@ def smooth_result_velocities(path: str | os.PathLike, sigma_s: float, *, unit: b
     ``ok`` window is refined from its own rotation and the mean velocity, and the answer kept where its
     ``loss_after`` is at most ``max_loss_increase`` (relative) above the window's own (module docstring);
     ``progress``: a bar over those windows. Recorded as ``velocity_smoothing_refined`` and
-    ``velocity_smoothing_max_loss_increase`` in ``post_processing``.
+    ``velocity_smoothing_max_loss_increase`` in ``post_processing``; a file already refined with the same
+    settings is left as it is (a resume of a finished run). The refined windows' flows are written one at a
+    time; a window whose ``refine`` raises keeps its own answer (a RuntimeWarning names it).
 
     Raises ValueError for a file without ``linear_velocity`` (the rotation and patch methods, or a run in
     which no window was solved), ``refine`` on unit (monocular) velocities, and a file already refined
     from its neighbours' mean with other settings, or smoothed without ``refine`` after that (its
     rotations and flows were changed: solve it again)."""
     path = Path(path)
-    keys = ("linear_velocity", "angular_velocity_rad_per_s", RAW_KEY, ROTATION_RAW_KEY, LOSS_RAW_KEY)
+    keys = ("linear_velocity", "angular_velocity_rad_per_s", RAW_KEY)
     result = read_result(path, load_flow=False, extras=keys)
     raw = result.extras.get(RAW_KEY, result.extras.get("linear_velocity"))
     if raw is None:
@@ -122,8 +126,9 @@ def smooth_result_velocities(path: str | os.PathLike, sigma_s: float, *, unit: b
     settings = {"velocity_smoothing_sigma_s": float(sigma_s)}
     if refine is not None:
         settings.update(velocity_smoothing_refined=True, velocity_smoothing_max_loss_increase=float(max_loss_increase))
-    if old.get("velocity_smoothing_refined") and (refine is None or any(old.get(key) != value
-                                                                        for key, value in settings.items())):
+    if old.get("velocity_smoothing_refined"):
+        if refine is not None and all(old.get(key) == value for key, value in settings.items()):
+            return path  # done already with these settings (a resume of a finished run): nothing changes
         raise ValueError(f"{path}: its windows were already refined from their neighbours' mean velocity (sigma "
                          f"{old.get('velocity_smoothing_sigma_s')} s), which changed their rotations and flows; "
                          "solve it again (--overwrite) to smooth it otherwise")
@@ -131,21 +136,28 @@ def smooth_result_velocities(path: str | os.PathLike, sigma_s: float, *, unit: b
     smoothed = smooth_velocities(t_mid, raw, result.ok, sigma_s, unit=unit)
     post = {**old, **settings}
     extras = {RAW_KEY: np.asarray(raw, dtype=np.float64), "linear_velocity": smoothed}
-    rows = None
-    if refine is not None:
-        omega_raw = result.extras.get(ROTATION_RAW_KEY, result.extras.get("angular_velocity_rad_per_s"))
-        loss_raw = np.asarray(result.extras.get(LOSS_RAW_KEY, result.loss_after), dtype=np.float64)
-        omega, velocity = np.array(omega_raw, dtype=np.float64), np.array(raw, dtype=np.float64)
-        flags = np.where(result.ok, 0, -1).astype(np.int8)
-        rows = {"flow_px_per_s": {}, "loss_after": {}}
+    if refine is None:
+        return update_result(path, extras, {POST_PROCESSING_KEY: post})
+    omega = np.array(result.extras["angular_velocity_rad_per_s"], dtype=np.float64)
+    velocity = np.array(raw, dtype=np.float64)
+    loss_own = np.asarray(result.loss_after, dtype=np.float64)
+    flags = np.where(result.ok, 0, -1).astype(np.int8)
+    extras.update({ROTATION_RAW_KEY: omega.copy(), LOSS_RAW_KEY: loss_own.copy(), "linear_velocity": velocity,
+                   "angular_velocity_rad_per_s": omega, REFINED_KEY: flags})
+
+    def rows():  # refined windows' flow and loss, written as they come (one window's flow in memory)
         for k in tqdm(np.flatnonzero(result.ok), disable=not progress, desc="refine from neighbours",
                       unit="window", dynamic_ncols=True):
-            out = refine(int(k), omega[k], smoothed[k])
-            if out is None or not out[2] <= loss_raw[k] * (1.0 + max_loss_increase):
+            try:
+                out = refine(int(k), extras[ROTATION_RAW_KEY][k], smoothed[k])
+            except Exception as exc:  # one window never stops the pass: it keeps its own answer
+                warnings.warn(f"{path}: window {k}: the refinement from the neighbours' mean failed "
+                              f"({type(exc).__name__}: {exc}); it keeps its own answer", RuntimeWarning, stacklevel=2)
                 continue
-            omega[k], velocity[k] = out[0], out[1]
-            rows["flow_px_per_s"][int(k)], rows["loss_after"][int(k)] = out[3], float(out[2])
-            flags[k] = 1
-        extras.update({ROTATION_RAW_KEY: np.asarray(omega_raw, dtype=np.float64), LOSS_RAW_KEY: loss_raw,
-                       "linear_velocity": velocity, "angular_velocity_rad_per_s": omega, REFINED_KEY: flags})
-    return update_result(path, extras, {POST_PROCESSING_KEY: post}, rows=rows)
+            if out is None or not out[2] <= loss_own[k] * (1.0 + max_loss_increase):
+                continue
+            omega[k], velocity[k], flags[k] = out[0], out[1], 1
+            yield "flow_px_per_s", int(k), out[3]
+            yield "loss_after", int(k), float(out[2])
+
+    return update_result(path, extras, {POST_PROCESSING_KEY: post}, rows=rows())

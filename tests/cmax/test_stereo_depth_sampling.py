@@ -46,7 +46,7 @@ def test_event_inverse_depth_reads_the_map_where_the_flow_puts_the_event():
                                rtol=1e-12)
     pix = StereoEgomotionSolver(CAM, right_cam, None)
     assert pix.refine_depth_sampling == "pixel" == DEPTH_SAMPLINGS[0]
-    assert pix.settings()["refine_depth_sampling"] == "pixel"
+    assert "refine_depth_sampling" not in pix.settings()  # the default: the settings of earlier runs
     assert ref.settings()["refine_depth_sampling"] == "reference"
     np.testing.assert_allclose(pix._event_inverse_depth(rho_map, x, y, tau, duration, flow, tau_ref), at_pixel,
                                rtol=1e-12)
@@ -59,8 +59,9 @@ def test_reading_the_depth_at_the_start_explains_a_motion_whose_depth_is_the_sta
     """A floor-like depth (rho growing down the image) and a camera moving forward: the flow of a point
     changes along its path, so an event at time s reads, at its own pixel, the depth of another point. With
     the depth map of the window's start and the true flow, reading it where each event was at the start
-    gives the true motion a lower loss (measured 4.3 / 4.8 % lower on seeds 5 / 6), and the refinement from
-    half the true motion ends near the truth (measured 0.05 / 0.81 deg; 0.87 / 0.59 at the pixel)."""
+    gives the true motion a lower loss (measured 4.3 / 4.8 % lower on seeds 5 / 6; this is what tells the two
+    readings apart), and the refinement from half the true motion ends near the truth (a check that the
+    option refines at all: measured 0.05 / 0.81 deg, and 0.87 / 0.59 at the pixel)."""
     right_cam, *_ = _pair()
     w_true, v_true = np.zeros(3), np.array([0.0, 0.0, 1.0])
     yy, _ = np.mgrid[0:SHAPE[0], 0:SHAPE[1]]

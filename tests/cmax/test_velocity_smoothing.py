@@ -121,19 +121,29 @@ def test_update_result_checks_names_and_window_counts(tmp_path):
 def test_update_result_rewrites_single_windows_of_flow_and_loss(tmp_path):
     path, res = _result(tmp_path / "r.h5")
     flow = np.full((2, 4, 5), 7.0, np.float32)
-    update_result(path, rows={"flow_px_per_s": {2: flow}, "loss_after": {2: 0.125, 4: 0.25}})
+    update_result(path, rows=iter([("flow_px_per_s", 2, flow), ("loss_after", 2, 0.125), ("loss_after", 4, 0.25)]))
     r = read_result(path)
     np.testing.assert_array_equal(r.flow_px_per_s[2], flow)
     np.testing.assert_array_equal(np.delete(r.flow_px_per_s, 2, axis=0), np.delete(res.flow_px_per_s, 2, axis=0))
     np.testing.assert_array_equal(r.loss_after, [0.5, 0.5, 0.125, 0.5, 0.25, 0.5])
     before = path.read_bytes()
     with pytest.raises(ResultFileError, match="cannot be rewritten by window"):
-        update_result(path, rows={"status": {0: "ok"}})
+        update_result(path, rows=[("status", 0, "ok")])
     with pytest.raises(ResultFileError, match=r"window 1 of shape \(2, 4\)"):
-        update_result(path, rows={"flow_px_per_s": {1: np.zeros((2, 4))}})
+        update_result(path, rows=[("flow_px_per_s", 1, np.zeros((2, 4)))])
     with pytest.raises(ResultFileError, match="window 6 of shape"):
-        update_result(path, rows={"loss_after": {6: 1.0}})
+        update_result(path, rows=[("loss_after", 6, 1.0)])
     assert path.read_bytes() == before and not list(tmp_path.glob(".*.tmp"))
+    # extras computed from what the rows did: called after the rows are written
+    seen = []
+
+    def rows():
+        seen.append(1)
+        yield "loss_after", 0, 0.75
+
+    update_result(path, lambda: {"n_rows": np.full(6, len(seen))}, rows=rows())
+    r = read_result(path)
+    assert r.loss_after[0] == 0.75 and np.all(r.extras["n_rows"] == 1)
 
 
 def test_refined_from_the_mean_keeps_a_window_only_within_the_loss_tolerance(tmp_path):
@@ -173,17 +183,12 @@ def test_refined_from_the_mean_keeps_a_window_only_within_the_loss_tolerance(tmp
     np.testing.assert_array_equal(r.extras[RAW_KEY], v)
     post = r.attrs["post_processing"]
     assert post["velocity_smoothing_refined"] and post["velocity_smoothing_max_loss_increase"] == 0.02
-    # again with the same settings: from the solver's own values, the same file contents
+    # again with the same settings (a resume of the finished run): done already, the file untouched
     calls.clear()
-    smooth_result_velocities(path, 0.1, refine=refine)
-    again = read_result(path)
-    assert calls == [0, 1, 2, 3, 4]
-    for key in ("linear_velocity", "angular_velocity_rad_per_s", "smoothing_refined"):
-        np.testing.assert_array_equal(again.extras[key], r.extras[key])
-    np.testing.assert_array_equal(again.flow_px_per_s, r.flow_px_per_s)
-    np.testing.assert_array_equal(again.loss_after, r.loss_after)
-    # other settings, or plain smoothing, would leave the changed rotations and flows behind: refused
     before = path.read_bytes()
+    smooth_result_velocities(path, 0.1, refine=refine)
+    assert calls == [] and path.read_bytes() == before
+    # other settings, or plain smoothing, would leave the changed rotations and flows behind: refused
     for kwargs in ({"refine": refine, "sigma_s": 0.2}, {"sigma_s": 0.1}):
         with pytest.raises(ValueError, match="already refined from their neighbours' mean"):
             smooth_result_velocities(path, **kwargs)
@@ -191,3 +196,20 @@ def test_refined_from_the_mean_keeps_a_window_only_within_the_loss_tolerance(tmp
     mono, _ = _result(tmp_path / "m.h5", unit="unit vector (direction only; monocular scale |v| = 1)")
     with pytest.raises(ValueError, match="needs metric velocities"):
         smooth_result_velocities(mono, 0.1, refine=refine)
+
+
+def test_a_window_whose_refinement_fails_keeps_its_own_answer(tmp_path):
+    path, res = _result(tmp_path / "r.h5")
+
+    def refine(k, omega, velocity):
+        if k == 1:
+            raise FloatingPointError("no finite loss")
+        return omega, velocity, 0.1, np.zeros((2, 4, 5), np.float32)
+
+    with pytest.warns(RuntimeWarning, match="window 1: the refinement from the neighbours' mean failed"):
+        smooth_result_velocities(path, 0.1, refine=refine)
+    r = read_result(path)
+    np.testing.assert_array_equal(r.extras["smoothing_refined"], [1, 0, 1, 1, 1, -1])
+    np.testing.assert_array_equal(r.extras["linear_velocity"][1], res.extras["linear_velocity"][1])
+    np.testing.assert_array_equal(r.flow_px_per_s[1], res.flow_px_per_s[1])
+    assert r.loss_after[1] == 0.5 and r.loss_after[0] == 0.1

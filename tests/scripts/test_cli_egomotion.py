@@ -108,7 +108,7 @@ def test_egomotion_and_stereo_write_velocities_and_depth(sim, tmp_path, capsys):
     settings = read_result(left_only, load_flow=False).attrs["stereo"]
     assert settings["refine_right_weight"] == 0.0 and not settings["static_depth"]
     assert settings["refine_depth_sampling"] == "reference"
-    assert res.attrs["stereo"]["refine_depth_sampling"] == "pixel"
+    assert "refine_depth_sampling" not in res.attrs["stereo"]  # the default (pixel) is not recorded
     assert settings["match_radius"] == [11, 11] and settings["match_shift_window"] == [[11, 11], [17, 17]]
     assert res.attrs["stereo"]["match_shift_window"] == [[1, 11], [17, 17]]
     assert res.attrs["stereo"]["static_depth"]
@@ -125,10 +125,12 @@ def test_egomotion_and_stereo_write_velocities_and_depth(sim, tmp_path, capsys):
     assert not np.allclose(res.extras["inverse_depth"][both], res_old.extras["inverse_depth"][both])
 
 
-def test_stereo_smooth_refine(sim, tmp_path, capsys):
+@pytest.mark.parametrize("extra", [(), ("--stereo-depth-sampling", "reference", "--min-window-events", 4000)])
+def test_stereo_smooth_refine(sim, tmp_path, capsys, extra):
     """``--smooth-velocity S --smooth-refine``: each ok window refined again from its neighbours' mean; the
     refined windows' flow is their motion's rigid flow on their matched depth, their loss within 2 % of their
-    own; a resume of the finished run gives the same file."""
+    own; a resume of the finished run leaves the file as it is. Also with the reference depth sampling and
+    windows solved on longer spans."""
     from cmax.camera import PinholeCamera
     from cmax.motion_models import rigid_flow_dense
     from eval.calibration import find_camchain, read_camchain
@@ -138,10 +140,11 @@ def test_stereo_smooth_refine(sim, tmp_path, capsys):
     for again in ((), ("--resume",)):
         rc, _, err = cli(capsys, "solve", sim["data"], "--out", out, "--method", "stereo-egomotion", "--calib",
                          sim["calib_dir"], "--no-progress", "--frame-step", 6, "--smooth-velocity", 0.1,
-                         "--smooth-refine", *again)
+                         "--smooth-refine", *extra, *again)
         assert rc == 0, err
-        files.append(read_result(out))
-    r = files[0]
+        files.append(out.read_bytes())
+    assert files[1] == files[0]
+    r = read_result(out)
     flags = r.extras["smoothing_refined"]
     ok = np.array(r.status) == "ok"
     np.testing.assert_array_equal(flags < 0, ~ok)
@@ -157,9 +160,9 @@ def test_stereo_smooth_refine(sim, tmp_path, capsys):
     np.testing.assert_array_equal(r.extras["linear_velocity"][own], r.extras["linear_velocity_per_window"][own])
     np.testing.assert_array_equal(r.extras["angular_velocity_rad_per_s"][own],
                                   r.extras["angular_velocity_per_window"][own])
-    for key in ("linear_velocity", "angular_velocity_rad_per_s", "smoothing_refined"):
-        np.testing.assert_array_equal(files[1].extras[key], r.extras[key])
-    np.testing.assert_array_equal(files[1].flow_px_per_s, r.flow_px_per_s)
+    if extra:
+        assert r.attrs["stereo"]["refine_depth_sampling"] == "reference"
+        assert np.any(r.num_events[ok] == 4000)  # some windows were solved on a longer span
     for extra, msg in ((("--method", "stereo-egomotion"), "--smooth-refine needs --smooth-velocity"),
                        (("--method", "egomotion", "--smooth-velocity", 0.1),
                         "--smooth-refine applies to --method stereo-egomotion --stereo-depth matching"),
