@@ -432,15 +432,13 @@ def _neighbour_refiner(solver, source, windows, path, min_window_events: int):
     run solved it on (:func:`cmax.driver.solve_range`) and its matched depth from the file. With
     ``refine_depth_sampling="reference"`` the depth is read by the window's flow in the file (the solve's
     refined one: the monocular flow it was matched with is not kept). A window whose own refinement the
-    solver rejected (``stereo_motion_refined`` 0: it kept the monocular motion, whose loss its
-    ``loss_after`` is) keeps the solver's rule for this one too: at most ``refine_max_loss_increase`` above."""
+    solver rejected (``stereo_motion_refined`` 0: it kept the monocular motion, whose loss its ``loss_after``
+    is) takes the pass's 2 % too, not the solver's 1 %: measured, the solver's rule there made ARPE, ARRE
+    and flow AEE worse (``benchmarks/README.md``)."""
     from cmax.driver import as_windows, solve_range, solve_span
     from cmax.result_file import read_window_array
 
     windows = as_windows(windows)
-    done = read_result(path, load_flow=False, extras=("stereo_motion_refined",))
-    refined_by_solver = np.asarray(done.extras.get("stereo_motion_refined", np.ones(len(windows))), bool)
-    own_loss = np.asarray(done.loss_after, dtype=np.float64)
 
     def refine(k: int, omega, velocity):
         win = windows[k]
@@ -451,12 +449,8 @@ def _neighbour_refiner(solver, source, windows, path, min_window_events: int):
             t0_s, t1_s = solve_span(t0_s, t1_s, events.t)
         rho = read_window_array(path, "inverse_depth", k)
         flow = read_window_array(path, "flow_px_per_s", k) if solver.refine_depth_sampling == "reference" else None
-        out = solver.refine_window(events, t0_s, t1_s, rho, omega, velocity, reference_t0_s=float(win.t0_s),
-                                   depth_flow=flow)
-        if out is not None and not refined_by_solver[k] and not out[2] <= own_loss[k] * (
-                1.0 + solver.refine_max_loss_increase):
-            return None
-        return out
+        return solver.refine_window(events, t0_s, t1_s, rho, omega, velocity, reference_t0_s=float(win.t0_s),
+                                    depth_flow=flow)
 
     return refine
 

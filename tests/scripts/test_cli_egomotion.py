@@ -406,3 +406,39 @@ def test_rectify_undoes_the_maps_and_returns_raw_grid_outputs(sim, tmp_path, cap
     rc, _, err = cli(capsys, "solve", data, "--out", tmp_path / "q.h5", "--method", "rotation", "--calib", nomaps,
                      "--rectify", "--no-progress")
     assert rc == 2 and "needs one <scene>_left_x_map.txt" in err
+
+
+def test_neighbour_refiner_solves_each_window_on_its_own_span(tmp_path):
+    """The pass refines a window on the events the run solved it on: with ``--min-window-events`` the
+    longer span centred on it, the reference time its own start; its matched depth from the file."""
+    from types import SimpleNamespace
+
+    from cmax.driver import Window
+    from cmax.events import from_arrays
+    from cmax.result_file import SolveResult, write_result
+    from scripts.cli import _neighbour_refiner
+
+    k = 2
+    res = SolveResult(np.array([0.0, 0.1]), np.array([0.1, 0.2]), np.zeros((k, 2, 3, 4), np.float32), np.ones(k),
+                      np.full(k, 0.5), np.zeros(k), np.zeros(k, np.int64), np.full(k, 10), ("ok", "ok"), (3, 4),
+                      np.array([0, 10]), np.array([10, 20]),
+                      {"inverse_depth": np.stack([np.full((3, 4), 0.25), np.full((3, 4), 0.5)])}, {})
+    path = write_result(tmp_path / "r.h5", res)
+    t = np.linspace(0.0, 0.38, 40)
+    source = SimpleNamespace(num_events=40, events=lambda e0, e1: from_arrays(
+        np.zeros(e1 - e0), np.zeros(e1 - e0), t[e0:e1], np.ones(e1 - e0), (3, 4), time_unit="s"))
+    seen = []
+
+    def refine_window(ev, t0, t1, rho, omega, vel, reference_t0_s=None, depth_flow=None):
+        seen.append((len(ev), t0, t1, float(rho.mean()), reference_t0_s, depth_flow))
+        return "answer"
+
+    solver = SimpleNamespace(refine_window=refine_window, refine_depth_sampling="pixel")
+    windows = [Window(0.0, 0.1, 0, 10), (0.1, 0.2, 10, 20)]
+    assert _neighbour_refiner(solver, source, windows, path, 0)(1, np.zeros(3), np.ones(3)) == "answer"
+    assert seen[-1][:5] == (10, 0.1, 0.2, 0.5, 0.1) and seen[-1][5] is None
+    _neighbour_refiner(solver, source, windows, path, 16)(1, np.zeros(3), np.ones(3))
+    n, t0, t1, rho, ref, _ = seen[-1]
+    # events 7..23 (16 centred on the window's middle, event 15), the span widened to hold them
+    assert n == 16 and t0 == pytest.approx(t[7]) and t1 == pytest.approx(np.nextafter(t[22], np.inf))
+    assert rho == 0.5 and ref == 0.1
