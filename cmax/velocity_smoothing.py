@@ -35,6 +35,7 @@ settings (a resume) changes nothing. Measured on the 12 stereo cases of
 from __future__ import annotations
 
 import os
+import pickle
 import warnings
 from pathlib import Path
 
@@ -86,8 +87,44 @@ def smooth_velocities(t_s, velocity, ok, sigma_s: float, *, unit: bool = False) 
     return out
 
 
+_WORKER_REFINE = None
+
+
+def _init_refine_worker(pickled: bytes) -> None:
+    # unpickled here, so that the worker opens its own files (an HDF5 handle must not cross a fork)
+    global _WORKER_REFINE
+    _WORKER_REFINE = pickle.loads(pickled)
+
+
+def _refine_one(k: int, omega, velocity):
+    """``(k, answer, None)`` or ``(k, None, error text)``: one window refined in a worker process."""
+    try:
+        return k, _WORKER_REFINE(k, omega, velocity), None
+    except Exception as exc:  # reported by the caller, which keeps the window's own answer
+        return k, None, f"{type(exc).__name__}: {exc}"
+
+
+def _refined_answers(refine, ks, omega, mean, jobs: int):
+    """``(k, answer or None, error text or None)`` for the windows ``ks`` in order, on ``jobs`` processes
+    (``refine`` must pickle: each worker gets a copy)."""
+    if jobs <= 1 or len(ks) <= 1:
+        for k in ks:
+            try:
+                yield k, refine(int(k), omega[k], mean[k]), None
+            except Exception as exc:
+                yield k, None, f"{type(exc).__name__}: {exc}"
+        return
+    from concurrent.futures import ProcessPoolExecutor
+
+    from .driver import _mp_context
+
+    with ProcessPoolExecutor(min(int(jobs), len(ks)), mp_context=_mp_context(), initializer=_init_refine_worker,
+                             initargs=(pickle.dumps(refine),)) as pool:
+        yield from pool.map(_refine_one, [int(k) for k in ks], [omega[k] for k in ks], [mean[k] for k in ks])
+
+
 def smooth_result_velocities(path: str | os.PathLike, sigma_s: float, *, unit: bool | None = None, refine=None,
-                             max_loss_increase: float = 0.02, progress: bool = False) -> Path:
+                             max_loss_increase: float = 0.02, progress: bool = False, jobs: int = 1) -> Path:
     """Smooth the ``linear_velocity`` of the result file ``path`` in place (atomically, without reading its
     flow or depth: :func:`cmax.result_file.update_result`; module docstring).
 
@@ -99,10 +136,11 @@ def smooth_result_velocities(path: str | os.PathLike, sigma_s: float, *, unit: b
     refines window ``k`` from that start (:meth:`cmax.stereo.StereoEgomotionSolver.refine_window`): each
     ``ok`` window is refined from its own rotation and the mean velocity, and the answer kept where its
     ``loss_after`` is at most ``max_loss_increase`` (relative) above the window's own (module docstring);
-    ``progress``: a bar over those windows. Recorded as ``velocity_smoothing_refined`` and
-    ``velocity_smoothing_max_loss_increase`` in ``post_processing``; a file already refined with the same
-    settings is left as it is (a resume of a finished run). The refined windows' flows are written one at a
-    time; a window whose ``refine`` raises keeps its own answer (a RuntimeWarning names it).
+    ``progress``: a bar over those windows; ``jobs``: that many windows refined at once, in processes
+    (``refine`` must then pickle). Recorded as ``velocity_smoothing_refined``
+    and ``velocity_smoothing_max_loss_increase`` in ``post_processing``; a file already refined with the
+    same settings is left as it is (a resume of a finished run). The refined windows' flows are written as
+    they come; a window whose ``refine`` raises keeps its own answer (a RuntimeWarning names it).
 
     Raises ValueError for a file without ``linear_velocity`` (the rotation and patch methods, or a run in
     which no window was solved), ``refine`` on unit (monocular) velocities, and a file already refined
@@ -145,14 +183,14 @@ def smooth_result_velocities(path: str | os.PathLike, sigma_s: float, *, unit: b
     extras.update({ROTATION_RAW_KEY: omega.copy(), LOSS_RAW_KEY: loss_own.copy(), "linear_velocity": velocity,
                    "angular_velocity_rad_per_s": omega, REFINED_KEY: flags})
 
-    def rows():  # refined windows' flow and loss, written as they come (one window's flow in memory)
-        for k in tqdm(np.flatnonzero(result.ok), disable=not progress, desc="refine from neighbours",
-                      unit="window", dynamic_ncols=True):
-            try:
-                out = refine(int(k), extras[ROTATION_RAW_KEY][k], smoothed[k])
-            except Exception as exc:  # one window never stops the pass: it keeps its own answer
-                warnings.warn(f"{path}: window {k}: the refinement from the neighbours' mean failed "
-                              f"({type(exc).__name__}: {exc}); it keeps its own answer", RuntimeWarning, stacklevel=2)
+    def rows():  # refined windows' flow and loss, written as they come (a few windows' flows in memory)
+        ks = np.flatnonzero(result.ok)
+        answers = _refined_answers(refine, ks, extras[ROTATION_RAW_KEY], smoothed, jobs)
+        for k, out, error in tqdm(answers, total=len(ks), disable=not progress, desc="refine from neighbours",
+                                  unit="window", dynamic_ncols=True):
+            if error is not None:  # one window never stops the pass: it keeps its own answer
+                warnings.warn(f"{path}: window {k}: the refinement from the neighbours' mean failed ({error}); "
+                              "it keeps its own answer", RuntimeWarning, stacklevel=2)
                 continue
             if out is None or not out[2] <= loss_own[k] * (1.0 + max_loss_increase):
                 continue

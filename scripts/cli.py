@@ -426,7 +426,7 @@ def _open_input(args):
                    f"got {str(path)!r}")
 
 
-def _neighbour_refiner(solver, source, windows, path, min_window_events: int):
+class _NeighbourRefiner:
     """``refine(k, omega, velocity)`` for :func:`cmax.velocity_smoothing.smooth_result_velocities`: window
     ``k`` of the finished run ``path`` refined by the stereo ``solver`` from that start, on the events the
     run solved it on (:func:`cmax.driver.solve_range`) and its matched depth from the file. With
@@ -434,25 +434,29 @@ def _neighbour_refiner(solver, source, windows, path, min_window_events: int):
     refined one: the monocular flow it was matched with is not kept). A window whose own refinement the
     solver rejected (``stereo_motion_refined`` 0: it kept the monocular motion, whose loss its ``loss_after``
     is) takes the pass's 2 % too, not the solver's 1 %: measured, the solver's rule there made ARPE, ARRE
-    and flow AEE worse (``benchmarks/README.md``)."""
-    from cmax.driver import as_windows, solve_range, solve_span
-    from cmax.result_file import read_window_array
+    and flow AEE worse (``benchmarks/README.md``). It pickles (the pass's worker processes get copies)."""
 
-    windows = as_windows(windows)
+    def __init__(self, solver, source, windows, path, min_window_events: int) -> None:
+        from cmax.driver import as_windows
 
-    def refine(k: int, omega, velocity):
-        win = windows[k]
-        e0, e1 = solve_range(win.e0, win.e1, source.num_events, min_window_events)
-        events = source.events(e0, e1)
+        self.solver, self.source, self.path = solver, source, str(path)
+        self.windows, self.min_window_events = as_windows(windows), int(min_window_events)
+
+    def __call__(self, k: int, omega, velocity):
+        from cmax.driver import solve_range, solve_span
+        from cmax.result_file import read_window_array
+
+        win = self.windows[k]
+        e0, e1 = solve_range(win.e0, win.e1, self.source.num_events, self.min_window_events)
+        events = self.source.events(e0, e1)
         t0_s, t1_s = float(win.t0_s), float(win.t1_s)
         if (e0, e1) != (int(win.e0), int(win.e1)):
             t0_s, t1_s = solve_span(t0_s, t1_s, events.t)
-        rho = read_window_array(path, "inverse_depth", k)
-        flow = read_window_array(path, "flow_px_per_s", k) if solver.refine_depth_sampling == "reference" else None
-        return solver.refine_window(events, t0_s, t1_s, rho, omega, velocity, reference_t0_s=float(win.t0_s),
-                                    depth_flow=flow)
-
-    return refine
+        rho = read_window_array(self.path, "inverse_depth", k)
+        flow = (read_window_array(self.path, "flow_px_per_s", k) if self.solver.refine_depth_sampling == "reference"
+                else None)
+        return self.solver.refine_window(events, t0_s, t1_s, rho, omega, velocity, reference_t0_s=float(win.t0_s),
+                                         depth_flow=flow)
 
 
 def _run_solve(args) -> int:
@@ -489,11 +493,11 @@ def _run_solve(args) -> int:
         from cmax.velocity_smoothing import smooth_result_velocities
 
         if "linear_velocity" in read_result(report.path, load_flow=False, extras=("linear_velocity",)).extras:
-            refine = (_neighbour_refiner(solver, source, windows, report.path, int(args.min_window_events))
+            refine = (_NeighbourRefiner(solver, source, windows, report.path, int(args.min_window_events))
                       if args.smooth_refine else None)
             try:
                 smooth_result_velocities(report.path, args.smooth_velocity, refine=refine,
-                                         progress=not args.no_progress)
+                                         progress=not args.no_progress, jobs=args.jobs)
             except ValueError as exc:
                 raise CliError(str(exc)) from exc
         else:

@@ -213,3 +213,27 @@ def test_a_window_whose_refinement_fails_keeps_its_own_answer(tmp_path):
     np.testing.assert_array_equal(r.extras["linear_velocity"][1], res.extras["linear_velocity"][1])
     np.testing.assert_array_equal(r.flow_px_per_s[1], res.flow_px_per_s[1])
     assert r.loss_after[1] == 0.5 and r.loss_after[0] == 0.1
+
+
+class _ScaledRefine:
+    """A picklable stand-in for the stereo solver's refinement (the worker processes get copies)."""
+
+    def __call__(self, k, omega, velocity):
+        if k == 3:
+            raise FloatingPointError("no finite loss")
+        return omega * 0.5, velocity * 3.0, 0.49, np.full((2, 4, 5), float(k), np.float32)
+
+
+def test_refined_in_worker_processes_as_in_one(tmp_path):
+    one, _ = _result(tmp_path / "one.h5")
+    two, _ = _result(tmp_path / "two.h5")
+    with pytest.warns(RuntimeWarning, match="window 3: the refinement .* failed .*FloatingPointError"):
+        smooth_result_velocities(one, 0.1, refine=_ScaledRefine())
+    with pytest.warns(RuntimeWarning, match="window 3: the refinement .* failed .*FloatingPointError"):
+        smooth_result_velocities(two, 0.1, refine=_ScaledRefine(), jobs=2)
+    a, b = read_result(one), read_result(two)
+    np.testing.assert_array_equal(a.extras["smoothing_refined"], [1, 1, 1, 0, 1, -1])
+    for key in ("linear_velocity", "angular_velocity_rad_per_s", "smoothing_refined"):
+        np.testing.assert_array_equal(b.extras[key], a.extras[key])
+    np.testing.assert_array_equal(b.flow_px_per_s, a.flow_px_per_s)
+    np.testing.assert_array_equal(b.loss_after, a.loss_after)

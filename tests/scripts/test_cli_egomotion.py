@@ -163,6 +163,15 @@ def test_stereo_smooth_refine(sim, tmp_path, capsys, extra):
     if extra:
         assert r.attrs["stereo"]["refine_depth_sampling"] == "reference"
         assert np.any(r.num_events[ok] == 4000)  # some windows were solved on a longer span
+    else:  # the pass on two worker processes gives the same answers
+        rc, _, err = cli(capsys, "solve", sim["data"], "--out", tmp_path / "two.h5", "--method", "stereo-egomotion",
+                         "--calib", sim["calib_dir"], "--no-progress", "--frame-step", 6, "--smooth-velocity", 0.1,
+                         "--smooth-refine", "--jobs", 2)
+        assert rc == 0, err
+        two = read_result(tmp_path / "two.h5")
+        for key in ("linear_velocity", "angular_velocity_rad_per_s", "smoothing_refined"):
+            np.testing.assert_array_equal(two.extras[key], r.extras[key])
+        np.testing.assert_array_equal(two.flow_px_per_s, r.flow_px_per_s)
     for extra, msg in ((("--method", "stereo-egomotion"), "--smooth-refine needs --smooth-velocity"),
                        (("--method", "egomotion", "--smooth-velocity", 0.1),
                         "--smooth-refine applies to --method stereo-egomotion --stereo-depth matching"),
@@ -416,7 +425,7 @@ def test_neighbour_refiner_solves_each_window_on_its_own_span(tmp_path):
     from cmax.driver import Window
     from cmax.events import from_arrays
     from cmax.result_file import SolveResult, write_result
-    from scripts.cli import _neighbour_refiner
+    from scripts.cli import _NeighbourRefiner
 
     k = 2
     res = SolveResult(np.array([0.0, 0.1]), np.array([0.1, 0.2]), np.zeros((k, 2, 3, 4), np.float32), np.ones(k),
@@ -435,9 +444,9 @@ def test_neighbour_refiner_solves_each_window_on_its_own_span(tmp_path):
 
     solver = SimpleNamespace(refine_window=refine_window, refine_depth_sampling="pixel")
     windows = [Window(0.0, 0.1, 0, 10), (0.1, 0.2, 10, 20)]
-    assert _neighbour_refiner(solver, source, windows, path, 0)(1, np.zeros(3), np.ones(3)) == "answer"
+    assert _NeighbourRefiner(solver, source, windows, path, 0)(1, np.zeros(3), np.ones(3)) == "answer"
     assert seen[-1][:5] == (10, 0.1, 0.2, 0.5, 0.1) and seen[-1][5] is None
-    _neighbour_refiner(solver, source, windows, path, 16)(1, np.zeros(3), np.ones(3))
+    _NeighbourRefiner(solver, source, windows, path, 16)(1, np.zeros(3), np.ones(3))
     n, t0, t1, rho, ref, _ = seen[-1]
     # events 7..23 (16 centred on the window's middle, event 15), the span widened to hold them
     assert n == 16 and t0 == pytest.approx(t[7]) and t1 == pytest.approx(np.nextafter(t[22], np.inf))
