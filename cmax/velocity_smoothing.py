@@ -96,12 +96,16 @@ def _init_refine_worker(pickled: bytes) -> None:
     _WORKER_REFINE = pickle.loads(pickled)
 
 
-def _refine_one(k: int, omega, velocity):
-    """``(k, answer, None)`` or ``(k, None, error text)``: one window refined in a worker process."""
+def _attempt(refine, k: int, omega, velocity):
+    """``(k, answer, None)`` or ``(k, None, error text)``: one window refined."""
     try:
-        return k, _WORKER_REFINE(k, omega, velocity), None
+        return k, refine(k, omega, velocity), None
     except Exception as exc:  # reported by the caller, which keeps the window's own answer
         return k, None, f"{type(exc).__name__}: {exc}"
+
+
+def _refine_one(k: int, omega, velocity):
+    return _attempt(_WORKER_REFINE, k, omega, velocity)  # in a worker process
 
 
 def _refined_answers(refine, ks, omega, mean, jobs: int):
@@ -109,10 +113,7 @@ def _refined_answers(refine, ks, omega, mean, jobs: int):
     (``refine`` must pickle: each worker gets a copy)."""
     if jobs <= 1 or len(ks) <= 1:
         for k in ks:
-            try:
-                yield k, refine(int(k), omega[k], mean[k]), None
-            except Exception as exc:
-                yield k, None, f"{type(exc).__name__}: {exc}"
+            yield _attempt(refine, int(k), omega[k], mean[k])
         return
     from concurrent.futures import ProcessPoolExecutor
 
