@@ -151,6 +151,13 @@ def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip(float(a @ b) / den, -1.0, 1.0)))) if den > 0 else 180.0
 
 
+def _warp_to(x, y, tau, duration: float, flow: np.ndarray, tau_ref: float) -> tuple[np.ndarray, np.ndarray]:
+    """Positions at the normalised time ``tau_ref`` of events at pixels ``(x, y)``, normalised times ``tau``,
+    moved by ``flow`` (px/s, (2, H, W)) taken at their own pixel over a window of ``duration`` seconds."""
+    dt = (tau_ref - tau) * duration
+    return x + dt * sample(flow[0], x, y), y + dt * sample(flow[1], x, y)
+
+
 def _ncc(a: np.ndarray, b: np.ndarray) -> float:
     a = a - a.mean()
     b = b - b.mean()
@@ -444,10 +451,8 @@ class StereoEgomotionSolver:
         (x', y', polarity channel, x, y)."""
         x = ev.x.astype(np.float64)
         y = ev.y.astype(np.float64)
-        tau = (ev.t - t0_s) / duration
         pol = (ev.p <= 0).astype(np.int64)
-        dt = (tau_ref - tau) * duration
-        return x + dt * sample(flow[0], x, y), y + dt * sample(flow[1], x, y), pol, x, y
+        return (*_warp_to(x, y, (ev.t - t0_s) / duration, duration, flow, tau_ref), pol, x, y)
 
     def _match_depth(self, events: Events, right: Events, t0_s: float, duration: float, flow: np.ndarray,
                      tau_ref: float = 0.0):
@@ -612,8 +617,7 @@ class StereoEgomotionSolver:
         ``depth_flow``) at the event's own pixel."""
         if depth_flow is None or self.refine_depth_sampling == "pixel":
             return sample(rho_map, x, y)
-        dt = (tau_ref - tau) * duration
-        return sample(rho_map, x + dt * sample(depth_flow[0], x, y), y + dt * sample(depth_flow[1], x, y))
+        return sample(rho_map, *_warp_to(x, y, tau, duration, depth_flow, tau_ref))
 
     def _rigid_objective(self, win, inverse_depth: np.ndarray, max_events: int, right_view=None, depth_flow=None,
                          tau_ref: float = 0.0):
