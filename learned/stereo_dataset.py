@@ -32,7 +32,9 @@ network's terms (:func:`learned.egodepth_geometry.relative_motion_to_pose` of ``
 
 Checks (errors name the file and the key): the right camera absent (group ``davis/right``) or without
 events; the two cameras' event streams covering different times (first or last event more than
-``max_time_offset_s`` apart: not synchronised, or files of different lengths); sensors of different
+``max_time_offset_s`` apart: not synchronised, or files of different lengths); event rates that follow
+each other clearly more than ``max_sync_offset_s`` apart (a clock offset within the spans' tolerance,
+:mod:`cmax.stereo_sync`); sensors of different
 sizes; a right camera without a positive baseline.
 """
 
@@ -52,17 +54,13 @@ from cmax.camera import CameraError, PinholeCamera
 from cmax.mvsec import MvsecData, MvsecFormatError
 from cmax.result_file import ResultFileError, inverse_depth_is_metric, read_result, read_window_array
 from cmax.stereo import NO_MOTION_DEPTH
+from cmax.stereo_sync import SYNC_TOLERANCE_S, check_stereo_sync, event_span
 
 from .dataset import EventWindowDataset, _check_teacher, collate_event_windows
 from .egodepth_geometry import crop_intrinsics, relative_motion_to_pose
 from .volume import event_volume
 
 __all__ = ["StereoEventWindowDataset", "check_stereo_file", "collate_stereo_windows"]
-
-
-def _end_times(data: MvsecData) -> tuple[float, float]:
-    n = data.num_events
-    return float(data.events_array(0, 1)[0, 2]), float(data.events_array(n - 1, n)[0, 2])
 
 
 GAP_BIN_S = 1.0
@@ -93,13 +91,16 @@ def _right_gap(left: MvsecData, right: MvsecData, t0: float, t1: float) -> tuple
 
 
 def check_stereo_file(left_path: str | os.PathLike, right_path: str | os.PathLike | None = None,
-                      max_time_offset_s: float = 0.1) -> tuple[tuple[int, int], int, int]:
+                      max_time_offset_s: float = 0.1,
+                      max_sync_offset_s: float = SYNC_TOLERANCE_S) -> tuple[tuple[int, int], int, int]:
     """Check that ``left_path``'s left camera and ``right_path``'s (default the same file) right camera
     form a synchronised pair; returns ``(sensor size (H, W), left events, right events)``.
 
     Raises:
         cmax.mvsec.MvsecFormatError: a camera absent or without events, different sensor sizes, or event
-            streams whose first / last times differ by more than ``max_time_offset_s``.
+            streams whose first / last times differ by more than ``max_time_offset_s``, or whose event rates
+            clearly follow each other more than ``max_sync_offset_s`` apart
+            (:func:`cmax.stereo_sync.check_stereo_sync`; ``inf``: not checked).
 
     Warns (UserWarning) of a stretch of time where the right camera has under a tenth of its share of
     events (:func:`_right_gap`: a gap in its stream, which leaves the samples there without a right view).
@@ -119,12 +120,13 @@ def check_stereo_file(left_path: str | os.PathLike, right_path: str | os.PathLik
         if nr < 1:
             raise MvsecFormatError(f"{right_path}: davis/right/events: no events (a stereo sample needs the right "
                                    "camera's events; outdoor_day-like files without right data cannot be used)")
-        (l0, l1), (r0, r1) = _end_times(left), _end_times(right)
+        (l0, l1), (r0, r1) = event_span(left), event_span(right)
         if abs(l0 - r0) > max_time_offset_s or abs(l1 - r1) > max_time_offset_s:
             raise MvsecFormatError(
                 f"{right_path}: davis/right/events: span [{r0:.6f}, {r1:.6f}] s ({r1 - r0:.3f} s), but "
                 f"{left_path}: davis/left/events span [{l0:.6f}, {l1:.6f}] s ({l1 - l0:.3f} s): the cameras are "
                 f"not time-synchronised (first / last events more than {max_time_offset_s} s apart)")
+        check_stereo_sync(left, right, max_sync_offset_s)
         gap = _right_gap(left, right, max(l0, r0), min(l1, r1))
         if gap is not None:
             g0, g1, gl, gr = gap
@@ -180,7 +182,8 @@ class StereoEventWindowDataset(Dataset):
             :class:`learned.dataset.EventWindowDataset` (samples are drawn on the left camera).
         right_files: the files holding the right camera, one per file (default: the same files).
         rectify: optional ``{"left": f, "right": g}`` rectifying callables ``Events -> Events``.
-        max_time_offset_s: tolerance of the synchronisation check (:func:`check_stereo_file`).
+        max_time_offset_s: tolerance of the synchronisation check of the streams' ends, and
+        max_sync_offset_s: of their event rates (:func:`check_stereo_file`).
         teacher_files: optional, one stereo-egomotion result file per data file (see the module
             docstring).
     """
@@ -190,6 +193,7 @@ class StereoEventWindowDataset(Dataset):
                  num_bins: int = 9, seed: int = 0, random_crop: bool = False, random_start: bool = False,
                  right_files: Sequence[str | os.PathLike] | None = None,
                  rectify: Mapping[str, Callable] | None = None, max_time_offset_s: float = 0.1,
+                 max_sync_offset_s: float = SYNC_TOLERANCE_S,
                  teacher_files: Sequence[str | os.PathLike] | None = None) -> None:
         if isinstance(files, (str, os.PathLike)):
             files = [files]
@@ -208,7 +212,7 @@ class StereoEventWindowDataset(Dataset):
         for lf, rf in zip(files, right, strict=True):
             if not lf.exists():
                 raise FileNotFoundError(f"StereoEventWindowDataset: {lf}: no such file")
-            size, _, _ = check_stereo_file(lf, rf, max_time_offset_s)
+            size, _, _ = check_stereo_file(lf, rf, max_time_offset_s, max_sync_offset_s)
             try:
                 left_camera.check_sensor_size(size)
                 right_camera.check_sensor_size(size)

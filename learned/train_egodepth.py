@@ -93,6 +93,7 @@ from pathlib import Path
 import torch
 
 from cmax.camera import CameraError, PinholeCamera
+from cmax.stereo_sync import SYNC_TOLERANCE_S
 
 from .egodepth_loss import STEREO_RESOLUTIONS, disparity_teacher_loss, egodepth_loss, pose_teacher_loss
 from .egodepth_network import EgoDepthNet
@@ -136,7 +137,9 @@ class EgoDepthConfig(TrainConfig):
     ``init_disparity_fraction``, ``rotation_scale``, ``translation_scale``: the network
     (:class:`learned.egodepth_network.EgoDepthNet`; its disparity scale is the crop width). ``rectify``:
     rectify events with the calibration folder's maps. ``max_time_offset_s``: the left / right
-    synchronisation tolerance. ``loss_eps`` and ``loss_normalize`` go to the timestamp loss as for the flow
+    synchronisation tolerance of the streams' first and last events; ``max_sync_offset_s``: of their event
+    rates (:mod:`cmax.stereo_sync`; ``inf``: not checked).
+    ``loss_eps`` and ``loss_normalize`` go to the timestamp loss as for the flow
     network. ``teacher_files``, ``teacher_weight``, ``teacher_steps``: the depth teacher (one
     ``cmax solve DATA --method stereo-egomotion --window-events num_events`` result per data file; its
     weight falls linearly to 0 at ``teacher_steps``, as the flow network's teacher term):
@@ -171,6 +174,7 @@ class EgoDepthConfig(TrainConfig):
     train_only_pose: bool = False
     rectify: bool = False
     max_time_offset_s: float = 0.1
+    max_sync_offset_s: float = SYNC_TOLERANCE_S
 
     def validate(self) -> None:
         super().validate()
@@ -191,6 +195,9 @@ class EgoDepthConfig(TrainConfig):
         for name in ("census_beta", "charbonnier_eps", "rotation_scale", "translation_scale", "max_time_offset_s"):
             if not getattr(self, name) > 0:
                 bad(name, "must be > 0")
+        if isinstance(self.max_sync_offset_s, bool) or not isinstance(self.max_sync_offset_s, (int, float)) \
+                or not self.max_sync_offset_s > 0:
+            bad("max_sync_offset_s", "must be a number > 0 (inf: no check)")
         if self.pose_teacher_weight > 0 and self.teacher_steps < 1:
             bad("pose_teacher_weight", "> 0 needs teacher_steps >= 1 (the steps over which its weight falls to 0)")
         if not 0 < self.init_disparity_fraction < 1:
@@ -333,6 +340,7 @@ def train_egodepth(config: EgoDepthConfig, data_files: str | os.PathLike | Seque
                                            crop=config.crop, num_bins=config.num_bins, seed=config.seed,
                                            random_crop=config.random_crop, random_start=config.random_start,
                                            rectify=rectify, max_time_offset_s=config.max_time_offset_s,
+                                           max_sync_offset_s=config.max_sync_offset_s,
                                            teacher_files=config.teacher_files if teachers else None)
     except CameraError as exc:
         raise CameraError(f"calibration {camchain}: {exc}") from exc

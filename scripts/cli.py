@@ -23,7 +23,9 @@ raw grid (:mod:`cmax.rectified`);
 ``--stereo-right-weight W`` the right window's weight in its motion refinement (default 1; 0: left only);
 ``--no-static-depth`` leaves its windows without motion without depth (default: ``no_motion_depth``);
 ``--stereo-match-window rows|square`` its matching windows (:data:`cmax.stereo.MATCH_WINDOWS`; default rows);
-``--stereo-depth-sampling pixel|reference`` where its refinement reads each event's depth (default pixel).
+``--stereo-depth-sampling pixel|reference`` where its refinement reads each event's depth (default pixel);
+``--stereo-max-offset-ms MS`` the clock offset of the two cameras' event rates it refuses (default 40;
+:mod:`cmax.stereo_sync`).
 ``--set FIELD=VALUE`` (repeatable) sets any field of the method's config (``PatchFlowConfig`` /
 ``EgomotionConfig``), the value a Python literal; it is recorded in the result file's solver settings.
 
@@ -70,6 +72,7 @@ from cmax.result_file import (
     summarize,
 )
 from cmax.stereo import DEPTH_METHODS, DEPTH_SAMPLINGS, MATCH_WINDOWS
+from cmax.stereo_sync import SYNC_TOLERANCE_S, check_stereo_sync
 from eval.evaluate import EvaluationError, evaluate_flow
 from eval.protocols import PROTOCOLS
 from eval.tables import FLOW_SEQUENCES, TableError, load_results, results_tables, tables_from_dirs, write_text_atomic
@@ -166,6 +169,10 @@ def _add_solve(p: argparse.ArgumentParser) -> None:
                    help="stereo-egomotion (matching): where the motion refinement reads each event's inverse depth "
                         "off the matched map; pixel (default: at the event's own pixel) or reference (where the "
                         "matching's flow put the event at the map's time)")
+    p.add_argument("--stereo-max-offset-ms", type=float, default=None, metavar="MS",
+                   help="stereo-egomotion: refuse a file whose right camera's event rate clearly follows the "
+                        "left's more than MS ms apart (a clock offset; cmax.stereo_sync; default "
+                        f"{SYNC_TOLERANCE_S * 1e3:g}; inf: no check)")
 
 
 #: ``cmax solve --method`` choices.
@@ -257,7 +264,8 @@ def _egomotion_solver(args, source):
                                "camera's events come from the same file)")
             right_cam = _pinhole(stereo.right, "cam1")
             right = MvsecData(source.path, "right", tuple(source.sensor_size))
-            _check_right_events(right)
+            _check_right_events(right, source, SYNC_TOLERANCE_S if args.stereo_max_offset_ms is None
+                                else args.stereo_max_offset_ms * 1e-3)
             if maps is not None:
                 right = RectifiedEventSource(right, partial(rectify_events, map_x=maps.right_x, map_y=maps.right_y))
             extra = {} if args.stereo_right_weight is None else {"refine_right_weight": args.stereo_right_weight}
@@ -300,18 +308,24 @@ def _calib_error(path: Path, exc: Exception) -> str:
     return f"--calib: {text}" if str(path) in text else f"--calib {path}: {text}"
 
 
-def _check_right_events(right: MvsecData) -> None:
-    """CliError unless the file has the right camera's events (checked once, before any window: without
-    them every stereo window would fail)."""
+def _check_right_events(right: MvsecData, left: MvsecData, max_offset_s: float) -> None:
+    """CliError unless the file has the right camera's events, on the left camera's clock (checked once,
+    before any window: without them every stereo window would fail; :func:`cmax.stereo_sync.check_stereo_sync`)."""
     try:
-        n = right.num_events
-    except MvsecFormatError as exc:
-        raise CliError(f"--method stereo-egomotion needs the right camera's events: {exc}") from exc
+        try:
+            n = right.num_events
+        except MvsecFormatError as exc:
+            raise CliError(f"--method stereo-egomotion needs the right camera's events: {exc}") from exc
+        if n == 0:
+            raise CliError(f"--method stereo-egomotion needs the right camera's events: {right.path}: "
+                           "davis/right/events holds no events")
+        try:
+            check_stereo_sync(left, right, max_offset_s)
+        except MvsecFormatError as exc:
+            raise CliError(f"--method stereo-egomotion: {exc} (--stereo-max-offset-ms)") from exc
     finally:
-        right.close()  # the solver's workers reopen it lazily
-    if n == 0:
-        raise CliError(f"--method stereo-egomotion needs the right camera's events: {right.path}: "
-                       "davis/right/events holds no events")
+        right.close()  # the solver's workers reopen their files lazily
+        left.close()
 
 
 def _check_solve_args(args) -> None:
@@ -362,6 +376,11 @@ def _check_solve_args(args) -> None:
                         (args.stereo_depth_sampling is not None, "--stereo-depth-sampling")):
         if given and (args.method != "stereo-egomotion" or args.stereo_depth != "matching"):
             raise CliError(f"{flag} applies to --method stereo-egomotion --stereo-depth matching")
+    if args.stereo_max_offset_ms is not None:
+        if args.method != "stereo-egomotion":
+            raise CliError("--stereo-max-offset-ms applies to --method stereo-egomotion")
+        if not args.stereo_max_offset_ms > 0:
+            raise CliError(f"--stereo-max-offset-ms must be > 0 (inf: no check), got {args.stereo_max_offset_ms}")
     if args.stereo_right_weight is not None and not (math.isfinite(args.stereo_right_weight)
                                                      and args.stereo_right_weight >= 0):
         raise CliError(f"--stereo-right-weight must be a finite weight >= 0, got {args.stereo_right_weight}")

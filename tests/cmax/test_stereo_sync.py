@@ -1,0 +1,133 @@
+"""cmax.stereo_sync: the right camera's clock offset from the correlation of the two event rates, and the
+checks that refuse a clearly shifted stream (``check_stereo_file``, ``cmax solve --method stereo-egomotion``)."""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+import pytest
+
+from cmax.mvsec import MvsecData, MvsecFormatError, write_mvsec_data
+from cmax.stereo_sync import BIN_S, check_stereo_sync, estimate_stereo_offset
+from eval.simulator import simulate
+from learned.stereo_dataset import check_stereo_file
+from scripts.cli import main
+
+T0 = 1000.0
+
+
+def _rate_profile(seed: int, seconds: float) -> np.ndarray:
+    """A positive rate per 1 ms bin with changes at 10-300 ms scales (events per bin, mean ~ 40)."""
+    rng = np.random.default_rng(seed)
+    n = round(seconds / BIN_S)
+    r = np.zeros(n)
+    for width in (10, 40, 150):
+        k = np.ones(width) / width
+        r += np.convolve(rng.normal(size=n + width), k, "valid")[:n] * np.sqrt(width)
+    return 40.0 * np.exp(0.3 * r / r.std())
+
+
+def _events(counts: np.ndarray, seed: int, shift_bins: int = 0, jitter: bool = True) -> np.ndarray:
+    """(N, 4) MVSEC rows: ``counts[i]`` events in bin ``i + shift_bins`` (inside the bin's middle half)."""
+    rng = np.random.default_rng(seed)
+    bins = np.repeat(np.arange(counts.size), counts)
+    frac = 0.25 + 0.5 * rng.random(bins.size) if jitter else np.full(bins.size, 0.5)
+    t = np.sort(T0 + (bins + shift_bins + frac) * BIN_S)
+    pol = 2.0 * rng.integers(0, 2, t.size) - 1.0
+    return np.stack([rng.integers(0, 32, t.size), rng.integers(0, 24, t.size), t, pol], axis=1).astype(np.float64)
+
+
+def _pair(tmp_path, name, left_rows, right_rows) -> MvsecData:
+    path = tmp_path / f"{name}_data.hdf5"
+    write_mvsec_data(path, {"left": {"events": left_rows, "sensor_size": (24, 32)},
+                            "right": {"events": right_rows, "sensor_size": (24, 32)}})
+    return path
+
+
+def test_a_whole_bin_shift_of_the_same_stream_correlates_exactly(tmp_path):
+    counts = np.random.default_rng(0).poisson(_rate_profile(1, 3.0))
+    for shift in (0, 37, -61):
+        path = _pair(tmp_path, f"same{shift}", _events(counts, 2), _events(counts, 2, shift))
+        with MvsecData(path, "left") as left, MvsecData(path, "right") as right:
+            est = estimate_stereo_offset(left, right)
+        assert est.offset_s == pytest.approx(shift * BIN_S, abs=1e-9)
+        assert est.correlation == pytest.approx(1.0, abs=1e-9)  # the filters are shift-equivariant
+        assert est.lags_s[np.argmax(est.correlations)] == pytest.approx(shift * BIN_S)
+        assert est.segments == 1 and est.correlations.shape == (301,)
+
+
+def test_independent_poisson_streams_of_one_rate_give_the_offset(tmp_path):
+    profile = _rate_profile(3, 12.0)  # long enough for several stretches
+    rng = np.random.default_rng(4)
+    left = _events(rng.poisson(profile), 5)
+    for shift_ms in (0, 8, 30, 60, -70):
+        right = _events(rng.poisson(profile), 6, shift_ms)
+        path = _pair(tmp_path, f"poisson{shift_ms}", left, right)
+        with MvsecData(path, "left") as lf, MvsecData(path, "right") as rf:
+            est = estimate_stereo_offset(lf, rf)
+            assert est.segments >= 2
+            assert est.offset_s == pytest.approx(shift_ms * 1e-3, abs=2e-3)
+            if abs(shift_ms) <= 40:
+                assert check_stereo_sync(lf, rf).offset_s == est.offset_s  # within the tolerance: passes
+            else:
+                with pytest.raises(MvsecFormatError, match=rf"{path.name}: davis/right/events: .*"
+                                   rf"offset of {re.escape(f'{shift_ms:+d}')} ms .*not synchronised"):
+                    check_stereo_sync(lf, rf)
+                assert check_stereo_sync(lf, rf, tolerance_s=0.1) is not None  # a wider tolerance passes
+                assert check_stereo_sync(lf, rf, tolerance_s=np.inf) is None  # off
+            with pytest.raises(ValueError, match="tolerance must be > 0"):
+                check_stereo_sync(lf, rf, tolerance_s=0.0)
+
+
+def test_unrelated_or_short_streams_are_not_refused(tmp_path):
+    rng = np.random.default_rng(7)
+    a, b = _events(rng.poisson(_rate_profile(8, 6.0)), 9), _events(rng.poisson(_rate_profile(10, 6.0)), 11)
+    path = _pair(tmp_path, "unrelated", a, b)
+    with MvsecData(path, "left") as lf, MvsecData(path, "right") as rf:
+        est = check_stereo_sync(lf, rf)  # no error: nothing says the clocks differ
+        assert est.correlation < est.required_correlation
+    short = _events(rng.poisson(_rate_profile(12, 0.6)), 13)
+    path = _pair(tmp_path, "short", short, short)
+    with MvsecData(path, "left") as lf, MvsecData(path, "right") as rf:
+        assert estimate_stereo_offset(lf, rf) is None  # too short for the lags and the filters
+
+
+@pytest.fixture(scope="module")
+def sim(tmp_path_factory):
+    return simulate("indoor_flying", tmp_path_factory.mktemp("sync"), duration_s=1.5, seed=2, progress=False,
+                    camera_scale=0.5)
+
+
+def _shifted(src, dst, shift_s):
+    cams = {}
+    for name in ("left", "right"):
+        with MvsecData(src, name) as d:
+            ev = d.events_array(0, d.num_events)
+            if name == "right":
+                ev[:, 2] += shift_s
+            cams[name] = {"events": ev, "sensor_size": d.sensor_size}
+    write_mvsec_data(dst, cams)
+    return dst
+
+
+def test_a_simulated_pair_and_its_right_stream_shifted_by_50_ms(sim, tmp_path, capsys):
+    assert check_stereo_file(sim["data"])[0] == (130, 173)  # the simulator's clocks agree
+    with MvsecData(sim["data"], "left") as lf, MvsecData(sim["data"], "right") as rf:
+        assert abs(check_stereo_sync(lf, rf).offset_s) <= 0.005
+    late = _shifted(sim["data"], tmp_path / "late_data.hdf5", 0.05)
+    # the spans differ by 50 ms, inside the ends' 0.1 s tolerance: only the rates see it
+    with pytest.raises(MvsecFormatError, match=r"late_data.hdf5: davis/right/events: .*offset of \+5\d ms"):
+        check_stereo_file(late)
+    assert check_stereo_file(late, max_sync_offset_s=np.inf)[1] > 0
+    out = tmp_path / "r.h5"
+    args = ["solve", str(late), "--method", "stereo-egomotion", "--calib", str(sim["calib_dir"]), "--out", str(out),
+            "--window-events", "100000", "--no-progress"]
+    assert main(args) == 2
+    assert re.search(r"--method stereo-egomotion: .*late_data.hdf5: davis/right/events: .*offset of \+5\d ms.*"
+                     r"--stereo-max-offset-ms", capsys.readouterr().err)
+    assert not out.exists()
+    assert main([*args, "--stereo-max-offset-ms", "0"]) == 2
+    assert "--stereo-max-offset-ms must be > 0" in capsys.readouterr().err
+    assert main([*args, "--method", "egomotion", "--stereo-max-offset-ms", "30"]) == 2
+    assert "applies to --method stereo-egomotion" in capsys.readouterr().err
