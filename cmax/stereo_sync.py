@@ -2,9 +2,9 @@
 the correlation of their event rates.
 
 Both cameras of a stereo rig see the same scene at the same moments, so their event rates rise and fall
-together. Binned (:data:`BIN_S`), smoothed (two boxes of :data:`SMOOTH_S`, which also removes the
-periodic content of lights flickering at 100-120 Hz, or of a renderer's sub-steps, that would make the
-correlation repeat at their period) and with the slow trend removed (a :data:`TREND_S` moving average),
+together. Binned (:data:`BIN_S`), smoothed (two boxes of :data:`SMOOTH_S`, which also damp the
+periodic content of lights flickering at 100-120 Hz, or of a renderer's sub-steps, that keeps the
+correlation high at every multiple of their period) and with the slow trend removed (a :data:`TREND_S` moving average),
 the two rates are compared at every lag within ``max_lag_s``: the lag of the highest normalised
 correlation is the right camera's offset (right time = left time + offset). Up to
 :data:`MAX_SEGMENTS` stretches of :data:`SEGMENT_S` spread over the time both cameras cover are used,
