@@ -70,6 +70,7 @@ __all__ = [
     "as_windows",
     "parts_dir_for",
     "result_to_record",
+    "run_records",
     "run_windows",
     "solve_range",
     "solve_span",
@@ -416,6 +417,74 @@ def _manifest(windows: list[Window], sensor_size, attrs: dict) -> dict:
             "windows": [[w.t0_s, w.t1_s, w.e0, w.e1] for w in windows]}
 
 
+def _open_parts(out: Path, windows: list[Window], sensor_size, attrs: dict, resume: bool, overwrite: bool,
+                keep_parts: bool, command: str) -> tuple[Path, set[int]] | None:
+    """The parts folder of ``out`` and the windows already done there (the resume / overwrite rules of
+    :func:`run_windows`), or None when ``out`` is finished with the same windows and settings (resume)."""
+    manifest = _normalised(_manifest(windows, sensor_size, attrs))
+    parts = parts_dir_for(out)
+
+    if out.exists() and not overwrite:
+        if not resume:
+            raise DriverError(f"{out} exists; use resume to reuse it or overwrite to replace it "
+                              f"(`{command} --resume` / `--overwrite`)")
+        try:
+            done = read_result(out, load_flow=False, extras=())
+        except ResultFileError as exc:
+            raise DriverError(f"{out} exists but cannot be read ({exc}); use overwrite "
+                              f"(`{command} --overwrite`)") from exc
+        # (what was done to the finished file afterwards, e.g. cmax solve --smooth-velocity, is no setting)
+        old = {"attrs": {k: v for k, v in done.attrs.items() if k != POST_PROCESSING_KEY},
+               "sensor_size": list(done.sensor_size),
+               "windows": [[a, b] for a, b in zip(done.t0_s.tolist(), done.t1_s.tolist(), strict=True)]}
+        new = {"attrs": attrs, "sensor_size": list(sensor_size),
+               "windows": [[w.t0_s, w.t1_s] for w in windows]}
+        if old != new:
+            raise DriverError(f"{out} exists and was made with other windows or settings (differences: "
+                              f"{_mismatch(old, new)}); use overwrite (`{command} --overwrite`)")
+        if parts.exists() and not keep_parts:
+            shutil.rmtree(parts)
+        return None
+
+    manifest_path = parts / "manifest.json"
+    if parts.exists():
+        if overwrite:
+            shutil.rmtree(parts)
+        elif not resume:
+            raise DriverError(f"{parts} holds parts of an unfinished run; use resume to continue it or "
+                              f"overwrite to start again (`{command} --resume` / `--overwrite`)")
+        else:
+            try:
+                old = json.loads(manifest_path.read_text())
+            except (OSError, ValueError) as exc:
+                raise DriverError(f"{manifest_path}: cannot read ({exc}); use overwrite "
+                                  f"(`{command} --overwrite`)") from exc
+            if old != manifest:
+                raise DriverError(f"{parts} holds parts made with other windows or settings (differences: "
+                                  f"{_mismatch(old, manifest)}); use overwrite (`{command} --overwrite`)")
+    if not parts.exists():
+        parts.mkdir(parents=True)
+        write_text_atomic(manifest_path, json.dumps(manifest))
+
+    done_ks = set()
+    for k, w in enumerate(windows):
+        path = _part_path(parts, k)
+        if path.exists():
+            if _valid_part(path, w, sensor_size):
+                done_ks.add(k)
+            else:
+                warnings.warn(f"{path}: unreadable or for another window; computing window {k} again",
+                              stacklevel=2)
+                path.unlink()
+    return parts, done_ks
+
+
+def _finish(out: Path, parts: Path, windows: list[Window], sensor_size, attrs: dict, keep_parts: bool) -> None:
+    _assemble(out, parts, windows, sensor_size, attrs)
+    if not keep_parts:
+        shutil.rmtree(parts, ignore_errors=True)
+
+
 def run_windows(solver: Callable, source: EventSource, windows, out: str | os.PathLike, *, jobs: int = 1,
                 resume: bool = False, overwrite: bool = False, progress: bool = True, min_events: int = 1,
                 sensor_size: tuple[int, int] | None = None, attrs: dict | None = None,
@@ -470,61 +539,10 @@ def run_windows(solver: Callable, source: EventSource, windows, out: str | os.Pa
             raise DriverError(f"window {i}: event range [{w.e0}, {w.e1}) is not inside the input's "
                               f"{n_events} events")
     attrs = _normalised(dict(attrs or {}))
-    manifest = _normalised(_manifest(windows, sensor_size, attrs))
-    parts = parts_dir_for(out)
-
-    if out.exists() and not overwrite:
-        if not resume:
-            raise DriverError(f"{out} exists; use resume to reuse it or overwrite to replace it "
-                              "(`cmax solve --resume` / `--overwrite`)")
-        try:
-            done = read_result(out, load_flow=False, extras=())
-        except ResultFileError as exc:
-            raise DriverError(f"{out} exists but cannot be read ({exc}); use overwrite "
-                              "(`cmax solve --overwrite`)") from exc
-        # (what was done to the finished file afterwards, e.g. cmax solve --smooth-velocity, is no setting)
-        old = {"attrs": {k: v for k, v in done.attrs.items() if k != POST_PROCESSING_KEY},
-               "sensor_size": list(done.sensor_size),
-               "windows": [[a, b] for a, b in zip(done.t0_s.tolist(), done.t1_s.tolist(), strict=True)]}
-        new = {"attrs": attrs, "sensor_size": list(sensor_size),
-               "windows": [[w.t0_s, w.t1_s] for w in windows]}
-        if old != new:
-            raise DriverError(f"{out} exists and was made with other windows or settings (differences: "
-                              f"{_mismatch(old, new)}); use overwrite (`cmax solve --overwrite`)")
-        if parts.exists() and not keep_parts:
-            shutil.rmtree(parts)
+    opened = _open_parts(out, windows, sensor_size, attrs, resume, overwrite, keep_parts, "cmax solve")
+    if opened is None:
         return RunReport(out, len(windows), 0, len(windows), time.perf_counter() - start)
-
-    manifest_path = parts / "manifest.json"
-    if parts.exists():
-        if overwrite:
-            shutil.rmtree(parts)
-        elif not resume:
-            raise DriverError(f"{parts} holds parts of an unfinished run; use resume to continue it or "
-                              "overwrite to start again (`cmax solve --resume` / `--overwrite`)")
-        else:
-            try:
-                old = json.loads(manifest_path.read_text())
-            except (OSError, ValueError) as exc:
-                raise DriverError(f"{manifest_path}: cannot read ({exc}); use overwrite "
-                                  "(`cmax solve --overwrite`)") from exc
-            if old != manifest:
-                raise DriverError(f"{parts} holds parts made with other windows or settings (differences: "
-                                  f"{_mismatch(old, manifest)}); use overwrite (`cmax solve --overwrite`)")
-    if not parts.exists():
-        parts.mkdir(parents=True)
-        write_text_atomic(manifest_path, json.dumps(manifest))
-
-    done_ks = set()
-    for k, w in enumerate(windows):
-        path = _part_path(parts, k)
-        if path.exists():
-            if _valid_part(path, w, sensor_size):
-                done_ks.add(k)
-            else:
-                warnings.warn(f"{path}: unreadable or for another window; solving window {k} again",
-                              stacklevel=2)
-                path.unlink()
+    parts, done_ks = opened
     todo = [k for k in range(len(windows)) if k not in done_ks]
     runner = _Runner(solver, source, windows, sensor_size, min_events, parts, min_window_events)
     close = getattr(source, "close", None)
@@ -556,9 +574,46 @@ def run_windows(solver: Callable, source: EventSource, windows, out: str | os.Pa
         finally:
             executor.shutdown(wait=True, cancel_futures=True)
 
-    _assemble(out, parts, windows, sensor_size, attrs)
-    if not keep_parts:
-        shutil.rmtree(parts, ignore_errors=True)
+    _finish(out, parts, windows, sensor_size, attrs, keep_parts)
+    return RunReport(out, len(windows), len(todo), len(done_ks), time.perf_counter() - start)
+
+
+def run_records(record_of: Callable[[int, Window], WindowRecord], windows, out: str | os.PathLike,
+                sensor_size: tuple[int, int], *, attrs: dict | None = None, resume: bool = False,
+                overwrite: bool = False, progress: bool = True, desc: str = "windows",
+                command: str = "cmax", keep_parts: bool = False) -> RunReport:
+    """Write the result file ``out`` from ``record_of(k, window)`` for every window not done yet, in this
+    process and in order: the part files, resume rules and atomic assembly of :func:`run_windows`, for work
+    that is not a per-window solver of the window's own events (a network reading its own input, e.g.
+    :func:`learned.predict.predict`). ``command`` names the command in the resume / overwrite hints.
+
+    Raises:
+        DriverError: as :func:`run_windows` for existing output, parts or results of other settings. An
+            exception of ``record_of`` propagates, the windows finished before it kept for a resume.
+    """
+    start = time.perf_counter()
+    out = Path(out)
+    if resume and overwrite:
+        raise DriverError("choose either resume or overwrite, not both")
+    sensor_size = (int(sensor_size[0]), int(sensor_size[1]))
+    windows = as_windows(windows)
+    attrs = _normalised(dict(attrs or {}))
+    opened = _open_parts(out, windows, sensor_size, attrs, resume, overwrite, keep_parts, command)
+    if opened is None:
+        return RunReport(out, len(windows), 0, len(windows), time.perf_counter() - start)
+    parts, done_ks = opened
+    todo = [k for k in range(len(windows)) if k not in done_ks]
+    with tqdm(total=len(windows), initial=len(done_ks), disable=not progress, desc=desc, unit="window",
+              file=sys.stderr, dynamic_ncols=True) as bar:
+        for k in todo:
+            record = record_of(k, windows[k])
+            if (record.t0_s, record.t1_s, record.event_i0, record.event_i1) != (
+                    windows[k].t0_s, windows[k].t1_s, windows[k].e0, windows[k].e1):
+                raise DriverError(f"window {k}: the record is for [{record.t0_s}, {record.t1_s}) events "
+                                  f"[{record.event_i0}, {record.event_i1}), not for {windows[k]}")
+            _write_part(parts, k, record)
+            bar.update(1)
+    _finish(out, parts, windows, sensor_size, attrs, keep_parts)
     return RunReport(out, len(windows), len(todo), len(done_ks), time.perf_counter() - start)
 
 

@@ -19,14 +19,16 @@ changes, too short a recording) passes. The streams' first and last events are c
 keeps its span but not its clock, which only this check sees.
 
 Measured with ``python benchmarks/stereo_sync.py`` on the simulator's sequences, the right stream shifted by
--80 to +120 ms (2026-12-14; ``benchmarks/README.md``, "Stereo synchronisation check"). On the eight
+-50 to +80 ms (2026-12-14; ``benchmarks/README.md``, "Stereo synchronisation check"). On the eight
 full-scale 2-3 s sequences of ``benchmarks/stereo_depth.py`` (seeds 1-4) and the half-scale drive s23, the
 estimate is within 2 ms of the shift indoors and within 12 ms on the drives. On shorter (1.5-2 s) half
 and quarter-scale drives an unshifted pair reads +18 to +23 ms with a broad peak: the drives' event rates
 are not the same function of time in both cameras (their views differ by the baseline; the cause was not
-pinned down). Hence the default tolerance of 40 ms, at which no unshifted or 20 ms-shifted pair was refused
-and a shift of +50 or -50 ms was refused in 23 of the 34 cases, one of +80 ms on 15 of the 17 sequences
-(the two others inconclusive).
+pinned down). Hence the default tolerance of 40 ms, at which no unshifted or 20 ms-shifted pair was
+refused, a shift of ±50 ms was refused in 15 of 18 cases on the nine longer sequences (5 of 16 on eight
+short ones, most of them inconclusive), and +80 ms on all nine. A real single-camera recording split in
+two (33 events per ms, 2.4 s) was inconclusive at every shift: its halves' rates hardly correlate after
+the filters.
 """
 
 from __future__ import annotations
@@ -50,7 +52,7 @@ MAX_LAG_S = 0.15
 SYNC_TOLERANCE_S = 0.04
 """Default tolerance of :func:`check_stereo_sync` [s]."""
 MIN_CORRELATION = 0.3
-NOISE_SIGMAS = 3.0
+NOISE_SIGMAS = 4.0
 MARGIN = 0.1
 
 

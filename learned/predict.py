@@ -32,10 +32,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
+from cmax.driver import DriverError, run_records
 from cmax.mvsec import MvsecData
-from cmax.result_file import ResultWriter, WindowRecord
+from cmax.result_file import WindowRecord
 
 from .train import load_checkpoint, model_from_checkpoint
 from .volume import event_volume
@@ -76,6 +76,19 @@ def network_record(t0_s: float, t1_s: float, e0: int, e1: int, flow: np.ndarray,
                         event_i0=e0, event_i1=e1, extras=extras)
 
 
+def write_network_result(record_of, windows, out: Path, sensor_size, attrs: dict, resume: bool,
+                         progress: bool) -> Path:
+    """The predictors' result file from ``record_of(k, window)`` (:func:`cmax.driver.run_records`: a part file
+    per window in ``<out>.parts/``, assembled atomically at the end). ``resume``: continue an interrupted run
+    with the same checkpoint, data and settings (or keep its finished file); otherwise an existing result and
+    parts are replaced."""
+    try:
+        return run_records(record_of, windows, out, sensor_size, attrs=attrs, resume=resume, overwrite=not resume,
+                           progress=progress, desc="predict", command="cmax predict").path
+    except DriverError as exc:
+        raise ValueError(str(exc)) from exc
+
+
 def check_predict_args(region: str, dt, out, data_file) -> tuple[int, Path, Path]:
     """``(dt, out, data_file)`` checked (ValueError naming the argument): a known region, a positive whole
     number of frames, an output that is not the input. Shared by the predictors."""
@@ -99,7 +112,7 @@ def input_count(config: dict, num_events: int | None) -> int:
 
 def predict(checkpoint: str | os.PathLike, data_file: str | os.PathLike, dt: int, out: str | os.PathLike, *,
             num_events: int | None = None, region: str = "crop", camera: str = "left", frame_step: int = 1,
-            device: str = "cpu", progress: bool = True) -> Path:
+            device: str = "cpu", progress: bool = True, resume: bool = False) -> Path:
     """Predict the flow of every frame window of ``data_file`` and write the result file ``out``.
 
     Args:
@@ -110,12 +123,15 @@ def predict(checkpoint: str | os.PathLike, data_file: str | os.PathLike, dt: int
         region: ``"crop"`` (central crop of the training size) or ``"full"`` (see the module docstring).
         camera: ``"left"`` / ``"right"``. frame_step: windows start at frames 0, S, 2S, ...
         device: torch device. progress: a tqdm bar.
+        resume: continue an interrupted run (its part files in ``<out>.parts/``) with the same checkpoint,
+            data and settings, or keep its finished result; otherwise an existing ``out`` is replaced.
 
     Returns: the path of the result file.
 
     Raises:
         learned.train.CheckpointError: a bad checkpoint. ValueError: bad arguments, a crop larger than
-        the sensor. cmax.mvsec.MvsecFormatError: a data file that is not MVSEC-format.
+        the sensor, a resume of another run (naming the differences). cmax.mvsec.MvsecFormatError: a data
+        file that is not MVSEC-format.
     """
     dt, out, data_file = check_predict_args(region, dt, out, data_file)
     ckpt = load_checkpoint(checkpoint)
@@ -144,29 +160,29 @@ def predict(checkpoint: str | os.PathLike, data_file: str | os.PathLike, dt: int
                  "flow_region": [x0, y0, cw, ch], "flow_outside_region": "zero" if region == "crop" else "none",
                  "network_input_size": [in_h, in_w],
                  "unit_conversion": "px/s = (u, v) * (B - 1) / (t_N - t_0), (u, v) in px per bin"}
-        specs = {"input_t0_s": ((), np.float64), "input_t1_s": ((), np.float64),
-                 "input_num_events": ((), np.int64)}
-        with ResultWriter(out, len(windows), (big_h, big_w), attrs, specs) as writer:
-            for k, (t0, t1, e0, e1) in enumerate(tqdm(windows, disable=not progress, desc="predict",
-                                                      unit="window", dynamic_ncols=True)):
-                start = time.perf_counter()
-                flow = np.zeros((2, big_h, big_w), dtype=np.float32)
-                status, ev, (i0, i1) = window_input(data, t0, t1, count)
-                extras = {"input_t0_s": np.nan, "input_t1_s": np.nan, "input_num_events": i1 - i0}
-                if ev is not None:
-                    tn0, tn1 = float(ev.t[0]), float(ev.t[-1])
-                    extras["input_t0_s"], extras["input_t1_s"] = tn0, tn1
-                    if status == "ok":
-                        xs = ev.x.astype(np.float32) - np.float32(x0)
-                        ys = ev.y.astype(np.float32) - np.float32(y0)
-                        keep = (xs >= 0) & (xs <= cw - 1) & (ys >= 0) & (ys <= ch - 1)
-                        vol = event_volume(torch.from_numpy(xs[keep]), torch.from_numpy(ys[keep]),
-                                           torch.from_numpy(ev.t[keep].copy()), torch.from_numpy(ev.p[keep].copy()),
-                                           bins, in_h, in_w, t0_s=tn0, t1_s=tn1)
-                        with torch.no_grad():
-                            uv = model(vol.unsqueeze(0).to(device))[-1][0, :, :ch, :cw].double().cpu().numpy()
-                        flow[:, y0:y0 + ch, x0:x0 + cw] = uv * (bins - 1) / (tn1 - tn0)
-                writer.write(k, network_record(t0, t1, e0, e1, flow, status, start, extras))
+
+        def record_of(k: int, window) -> WindowRecord:
+            t0, t1, e0, e1 = window.t0_s, window.t1_s, window.e0, window.e1
+            start = time.perf_counter()
+            flow = np.zeros((2, big_h, big_w), dtype=np.float32)
+            status, ev, (i0, i1) = window_input(data, t0, t1, count)
+            extras = {"input_t0_s": np.nan, "input_t1_s": np.nan, "input_num_events": i1 - i0}
+            if ev is not None:
+                tn0, tn1 = float(ev.t[0]), float(ev.t[-1])
+                extras["input_t0_s"], extras["input_t1_s"] = tn0, tn1
+                if status == "ok":
+                    xs = ev.x.astype(np.float32) - np.float32(x0)
+                    ys = ev.y.astype(np.float32) - np.float32(y0)
+                    keep = (xs >= 0) & (xs <= cw - 1) & (ys >= 0) & (ys <= ch - 1)
+                    vol = event_volume(torch.from_numpy(xs[keep]), torch.from_numpy(ys[keep]),
+                                       torch.from_numpy(ev.t[keep].copy()), torch.from_numpy(ev.p[keep].copy()),
+                                       bins, in_h, in_w, t0_s=tn0, t1_s=tn1)
+                    with torch.no_grad():
+                        uv = model(vol.unsqueeze(0).to(device))[-1][0, :, :ch, :cw].double().cpu().numpy()
+                    flow[:, y0:y0 + ch, x0:x0 + cw] = uv * (bins - 1) / (tn1 - tn0)
+            return network_record(t0, t1, e0, e1, flow, status, start, extras)
+
+        write_network_result(record_of, windows, out, (big_h, big_w), attrs, resume, progress)
     finally:
         data.close()
     return out

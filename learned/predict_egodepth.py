@@ -35,14 +35,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from cmax.camera import CameraError, PinholeCamera
 from cmax.mvsec import MvsecData
-from cmax.result_file import ResultWriter
+from cmax.result_file import WindowRecord
 
 from .egodepth_geometry import flow_from_disparity_pose, pose_to_relative_motion, rotation_matrix_to_rotvec
-from .predict import check_predict_args, input_count, network_record, window_input
+from .predict import check_predict_args, input_count, network_record, window_input, write_network_result
 from .train_egodepth import egodepth_model_from_checkpoint, load_egodepth_checkpoint, load_stereo_cameras
 from .volume import event_volume
 
@@ -97,7 +96,7 @@ def _volume(ev, x0: int, y0: int, h: int, w: int, in_h: int, in_w: int, bins: in
 def predict_egodepth(checkpoint: str | os.PathLike, data_file: str | os.PathLike, dt: int, out: str | os.PathLike, *,
                      num_events: int | None = None, region: str = "crop", calib: str | os.PathLike | None = None,
                      frame_step: int = 1, device: str = "cpu", progress: bool = True,
-                     rectify: bool | None = None) -> Path:
+                     rectify: bool | None = None, resume: bool = False) -> Path:
     """Predict egomotion, depth and flow on every frame window of ``data_file`` (left camera) and write
     the result file ``out`` (see the module docstring).
 
@@ -107,7 +106,7 @@ def predict_egodepth(checkpoint: str | os.PathLike, data_file: str | os.PathLike
         num_events: events per network input (default the training ``num_events``).
         region: where the pose is predicted from: ``"crop"`` or ``"full"``.
         calib: a stereo calibration (camchain or folder) to use instead of the checkpoint's cameras.
-        frame_step, device, progress: as :func:`learned.predict.predict`.
+        frame_step, device, progress, resume: as :func:`learned.predict.predict`.
 
     Raises:
         learned.train.CheckpointError: not an egodepth checkpoint (a flow checkpoint is named as such).
@@ -154,53 +153,51 @@ def predict_egodepth(checkpoint: str | os.PathLike, data_file: str | os.PathLike
                  "focal_px": cam.fx, "linear_velocity_unit": "m/s", "depth_unit": "m",
                  "unit_conversion": "px/s = (u, v) * (B - 1) / (t_N - t_0), (u, v) in px per bin",
                  "rectified_events": grid is not None}
-        specs = {"angular_velocity_rad_per_s": ((3,), np.float64), "linear_velocity": ((3,), np.float64),
-                 "depth_m": ((big_h, big_w), np.float32), "pose_euler_rad": ((3,), np.float64),
-                 "pose_translation_m": ((3,), np.float64), "input_t0_s": ((), np.float64),
-                 "input_t1_s": ((), np.float64), "input_num_events": ((), np.int64)}
         nan3 = np.full(3, np.nan)
-        with ResultWriter(out, len(windows), (big_h, big_w), attrs, specs) as writer:
-            for k, (t0, t1, e0, e1) in enumerate(tqdm(windows, disable=not progress, desc="predict", unit="window",
-                                                      dynamic_ncols=True)):
-                start = time.perf_counter()
-                flow = np.zeros((2, big_h, big_w), dtype=np.float32)
-                status, ev, (i0, i1) = window_input(data, t0, t1, count)
-                extras = {"angular_velocity_rad_per_s": nan3, "linear_velocity": nan3,
-                          "depth_m": np.full((big_h, big_w), np.nan, np.float32), "pose_euler_rad": nan3,
-                          "pose_translation_m": nan3, "input_t0_s": np.nan, "input_t1_s": np.nan,
-                          "input_num_events": i1 - i0}
-                if ev is not None and grid is not None:
-                    ev = rectify_fn(ev)  # as in training; the outputs go back to the raw grid below
-                    if len(ev) < 2:
-                        ev, status = None, "too_few_events"
-                if ev is not None:
-                    tn0, tn1 = float(ev.t[0]), float(ev.t[-1])
-                    extras["input_t0_s"], extras["input_t1_s"] = tn0, tn1
-                    if status == "ok":
-                        full_vol = _volume(ev, 0, 0, big_h, big_w, pad_h, pad_w, bins, tn0, tn1)
-                        with torch.no_grad():
-                            full = model(full_vol.unsqueeze(0).to(device))
-                            if region == "crop":
-                                pose = model(_volume(ev, x0, y0, ch, cw, ch, cw, bins, tn0, tn1).unsqueeze(0)
-                                             .to(device))["pose"]
-                            else:
-                                pose = full["pose"]
-                            disp = full["disparity"][-1][:, :, :big_h, :big_w].double().cpu()
-                            pose = pose.double().cpu()
-                            uv = flow_from_disparity_pose(disp, pose, intr, baseline, bins)[0].numpy()
-                        flow = (uv * (bins - 1) / (tn1 - tn0)).astype(np.float32)
-                        if grid is not None:
-                            flow = grid.flow(flow)
-                            disp = torch.from_numpy(grid.field(disp.numpy()))
-                        r_rel, t_rel = pose_to_relative_motion(pose)
-                        span = tn1 - tn0
-                        extras["angular_velocity_rad_per_s"] = rotation_matrix_to_rotvec(r_rel)[0] / span
-                        extras["linear_velocity"] = t_rel[0] / span
-                        with np.errstate(divide="ignore"):  # zero disparity: infinite depth (scored as such)
-                            extras["depth_m"] = (cam.fx * baseline / disp[0, 0].numpy()).astype(np.float32)
-                        extras["pose_euler_rad"] = pose[0, :3].numpy()
-                        extras["pose_translation_m"] = pose[0, 3:].numpy()
-                writer.write(k, network_record(t0, t1, e0, e1, flow, status, start, extras))
+
+        def record_of(k: int, window) -> WindowRecord:
+            t0, t1, e0, e1 = window.t0_s, window.t1_s, window.e0, window.e1
+            start = time.perf_counter()
+            flow = np.zeros((2, big_h, big_w), dtype=np.float32)
+            status, ev, (i0, i1) = window_input(data, t0, t1, count)
+            extras = {"angular_velocity_rad_per_s": nan3, "linear_velocity": nan3,
+                      "depth_m": np.full((big_h, big_w), np.nan, np.float32), "pose_euler_rad": nan3,
+                      "pose_translation_m": nan3, "input_t0_s": np.nan, "input_t1_s": np.nan,
+                      "input_num_events": i1 - i0}
+            if ev is not None and grid is not None:
+                ev = rectify_fn(ev)  # as in training; the outputs go back to the raw grid below
+                if len(ev) < 2:
+                    ev, status = None, "too_few_events"
+            if ev is not None:
+                tn0, tn1 = float(ev.t[0]), float(ev.t[-1])
+                extras["input_t0_s"], extras["input_t1_s"] = tn0, tn1
+                if status == "ok":
+                    full_vol = _volume(ev, 0, 0, big_h, big_w, pad_h, pad_w, bins, tn0, tn1)
+                    with torch.no_grad():
+                        full = model(full_vol.unsqueeze(0).to(device))
+                        if region == "crop":
+                            pose = model(_volume(ev, x0, y0, ch, cw, ch, cw, bins, tn0, tn1).unsqueeze(0)
+                                         .to(device))["pose"]
+                        else:
+                            pose = full["pose"]
+                        disp = full["disparity"][-1][:, :, :big_h, :big_w].double().cpu()
+                        pose = pose.double().cpu()
+                        uv = flow_from_disparity_pose(disp, pose, intr, baseline, bins)[0].numpy()
+                    flow = (uv * (bins - 1) / (tn1 - tn0)).astype(np.float32)
+                    if grid is not None:
+                        flow = grid.flow(flow)
+                        disp = torch.from_numpy(grid.field(disp.numpy()))
+                    r_rel, t_rel = pose_to_relative_motion(pose)
+                    span = tn1 - tn0
+                    extras["angular_velocity_rad_per_s"] = rotation_matrix_to_rotvec(r_rel)[0] / span
+                    extras["linear_velocity"] = t_rel[0] / span
+                    with np.errstate(divide="ignore"):  # zero disparity: infinite depth (scored as such)
+                        extras["depth_m"] = (cam.fx * baseline / disp[0, 0].numpy()).astype(np.float32)
+                    extras["pose_euler_rad"] = pose[0, :3].numpy()
+                    extras["pose_translation_m"] = pose[0, 3:].numpy()
+            return network_record(t0, t1, e0, e1, flow, status, start, extras)
+
+        write_network_result(record_of, windows, out, (big_h, big_w), attrs, resume, progress)
     finally:
         data.close()
     return out

@@ -59,7 +59,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cmax.driver import DriverError, InMemorySource, run_windows, windows_by_count, windows_by_time
+from cmax.driver import DriverError, InMemorySource, parts_dir_for, run_windows, windows_by_count, windows_by_time
 from cmax.egomotion import RIGID_INITS
 from cmax.events import EventsError, load_npz
 from cmax.mvsec import MvsecData, MvsecFormatError
@@ -861,7 +861,11 @@ def _add_predict(p: argparse.ArgumentParser) -> None:
                            "outputs on the raw grid (default: as the checkpoint was trained, its rectify setting)")
     rect.add_argument("--no-rectify", action="store_false", dest="rectify",
                       help="--model egodepth: do not rectify the events, whatever the checkpoint was trained with")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing result")
+    again = p.add_mutually_exclusive_group()
+    again.add_argument("--overwrite", action="store_true", help="replace an existing result")
+    again.add_argument("--resume", action="store_true",
+                       help="continue an interrupted run (its parts in RESULT.h5.parts/) with the same checkpoint, "
+                            "data and options, or keep its finished result")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -882,19 +886,21 @@ def _run_predict(args) -> int:
     if Path(args.out).is_dir():
         raise CliError(f"--out {args.out} is a folder; name the result file to write (e.g. "
                        f"{Path(args.out) / 'pred.h5'})")
-    _refuse_existing([args.out], args.overwrite, "predict")
+    if not args.resume:
+        _refuse_existing([args.out, parts_dir_for(args.out)], args.overwrite, "predict; --resume continues or keeps "
+                         "a run of the same options")
     try:
         if args.model == "egodepth":
             from learned.predict_egodepth import predict_egodepth
 
             path = predict_egodepth(args.checkpoint, args.data, args.dt, args.out, num_events=args.num_events,
                                     region="full" if args.full_sensor else "crop", calib=args.calib,
-                                    rectify=args.rectify,
+                                    rectify=args.rectify, resume=args.resume,
                                     progress=not args.no_progress)
         else:
             path = predict(args.checkpoint, args.data, args.dt, args.out, num_events=args.num_events,
                            region="full" if args.full_sensor else "crop", camera=args.camera,
-                           progress=not args.no_progress)
+                           resume=args.resume, progress=not args.no_progress)
     except (CheckpointError, ValueError) as exc:
         raise CliError(str(exc)) from exc
     s = summarize(read_result(path, load_flow=False))

@@ -241,7 +241,7 @@ def test_resume_with_existing_parts_in_parallel(tmp_path):
         (parts / f"{k:07d}.npz").unlink()
     (parts / "0000002.npz").write_bytes(b"garbage")  # unreadable part: solved again (with a warning)
     log = tmp_path / "calls.txt"
-    with pytest.warns(UserWarning, match="solving window 2 again"):
+    with pytest.warns(UserWarning, match="computing window 2 again"):
         report = run_windows(
             partial(fake_solver, log=log), source, windows, out, resume=True, jobs=2, progress=False
         )

@@ -64,6 +64,12 @@ def test_result_is_consistent_and_scored_by_evaluate(trained, tmp_path):
     full = read_result(predict_egodepth(ckpt, seq["data"], 1, tmp_path / "full.h5", region="full", progress=False))
     np.testing.assert_allclose(full.extras["depth_m"], res.extras["depth_m"])  # disparity: whole sensor either way
     assert not np.allclose(full.extras["pose_euler_rad"], res.extras["pose_euler_rad"])
+    # resume: the finished file is kept as it is; a run of other options is refused, naming them
+    stamp = out.stat().st_mtime_ns
+    assert predict_egodepth(ckpt, seq["data"], 1, out, progress=False, resume=True) == out
+    assert out.stat().st_mtime_ns == stamp
+    with pytest.raises(ValueError, match=r"exists and was made with other windows or settings .*region"):
+        predict_egodepth(ckpt, seq["data"], 1, out, region="full", progress=False, resume=True)
 
 
 def test_cli_train_and_predict_egodepth(trained, tmp_path, capsys):

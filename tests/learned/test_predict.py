@@ -94,3 +94,49 @@ def test_bad_checkpoints_and_arguments(setup, tmp_path):
     with pytest.raises(ValueError, match="region"):
         predict(ckpt_path, paths["data"], 1, tmp_path / "p.h5", region="middle", progress=False)
     assert not (tmp_path / "p.h5").exists()
+
+
+def test_an_interrupted_prediction_resumes_to_the_same_file(setup, tmp_path, monkeypatch, capsys):
+    import learned.predict as lp
+    from cmax.driver import parts_dir_for
+    from scripts.cli import main
+
+    paths, ckpt_path = setup
+    whole = predict(ckpt_path, paths["data"], 1, tmp_path / "whole.h5", progress=False)
+    out = tmp_path / "pred.h5"
+    calls = []
+    real = lp.window_input
+
+    def stop_at_window_3(data, t0, t1, count):
+        calls.append(t0)
+        if len(calls) == 4:
+            raise KeyboardInterrupt
+        return real(data, t0, t1, count)
+
+    monkeypatch.setattr(lp, "window_input", stop_at_window_3)
+    with pytest.raises(KeyboardInterrupt):
+        predict(ckpt_path, paths["data"], 1, out, progress=False)
+    assert not out.exists() and len(list(parts_dir_for(out).glob("*.npz"))) == 3  # windows 0-2 kept
+    args = ["predict", "--checkpoint", str(ckpt_path), "--data", str(paths["data"]), "--dt", "1", "--out", str(out),
+            "--no-progress"]
+    assert main(args) == 2  # neither --resume nor --overwrite: the parts are named
+    assert f"{parts_dir_for(out)} exists" in capsys.readouterr().err
+    # another setting: refused, naming it
+    with pytest.raises(ValueError, match=r"parts made with other windows or settings .*input_num_events.*"
+                                         r"cmax predict --overwrite"):
+        predict(ckpt_path, paths["data"], 1, out, num_events=500, resume=True, progress=False)
+    calls.clear()
+    monkeypatch.setattr(lp, "window_input", lambda *a: (calls.append(a[1]), real(*a))[1])
+    assert main([*args, "--resume"]) == 0
+    n = len(MvsecData(paths["data"]).frame_windows(1))
+    assert len(calls) == n - 3 and not parts_dir_for(out).exists()  # only the missing windows computed
+    a, b = read_result(whole), read_result(out)
+    np.testing.assert_array_equal(a.flow_px_per_s, b.flow_px_per_s)
+    assert a.status == b.status and a.attrs == b.attrs
+    for key in a.extras:
+        np.testing.assert_array_equal(a.extras[key], b.extras[key])
+        assert a.extras[key].dtype == b.extras[key].dtype
+    calls.clear()
+    assert main([*args, "--resume"]) == 0 and calls == []  # finished: kept as it is
+    assert main(args) == 2 and "--overwrite" in capsys.readouterr().err
+    assert main([*args, "--overwrite"]) == 0 and len(calls) == n
