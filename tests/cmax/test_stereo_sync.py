@@ -4,6 +4,7 @@ checks that refuse a clearly shifted stream (``check_stereo_file``, ``cmax solve
 from __future__ import annotations
 
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -131,3 +132,19 @@ def test_a_simulated_pair_and_its_right_stream_shifted_by_50_ms(sim, tmp_path, c
     assert "--stereo-max-offset-ms must be > 0" in capsys.readouterr().err
     assert main([*args, "--method", "egomotion", "--stereo-max-offset-ms", "30"]) == 2
     assert "applies to --method stereo-egomotion" in capsys.readouterr().err
+
+
+def test_a_real_recording_split_in_two_is_not_refused(tmp_path):
+    """The DAVIS 346 sample (one camera, 2.4 s, a 25 Hz component in its rate) split at random into a
+    left and a right half: the same clock, but little common rate change survives the filters. The
+    chance peaks (about 40 ms away) must not read as an offset."""
+    z = np.load(Path(__file__).resolve().parents[1] / "data" / "davis346_sample.npz")
+    rows = np.stack([z["x"], z["y"], z["t"] * 1e-6, np.where(z["p"], 1.0, -1.0)], axis=1).astype(np.float64)
+    rows = rows[np.argsort(rows[:, 2], kind="stable")]
+    half = np.random.default_rng(0).random(len(rows)) < 0.5
+    path = tmp_path / "split_data.hdf5"
+    write_mvsec_data(path, {"left": {"events": rows[half], "sensor_size": (260, 346)},
+                            "right": {"events": rows[~half], "sensor_size": (260, 346)}})
+    with MvsecData(path, "left") as lf, MvsecData(path, "right") as rf:
+        est = check_stereo_sync(lf, rf)
+    assert est is not None and est.correlation < est.required_correlation  # inconclusive, so passed
