@@ -302,7 +302,7 @@ def _write_part(parts: Path, k: int, record: WindowRecord) -> None:
     for name, value in record.extras.items():
         arrays[f"extra.{name}"] = np.asarray(value)
     with atomic_path(_part_path(parts, k)) as tmp, open(tmp, "wb") as fh:
-        np.savez_compressed(fh, **arrays)
+        np.savez(fh, **arrays)  # uncompressed: deflate saves ~11 % of a float flow at ~24 ms a window
 
 
 def _read_part(path: Path) -> WindowRecord:
@@ -473,14 +473,16 @@ def _open_parts(out: Path, windows: list[Window], sensor_size, attrs: dict, resu
             if _valid_part(path, w, sensor_size):
                 done_ks.add(k)
             else:
+                # stacklevel 3: the caller of run_windows / run_records
                 warnings.warn(f"{path}: unreadable or for another window; computing window {k} again",
-                              stacklevel=2)
+                              stacklevel=3)
                 path.unlink()
     return parts, done_ks
 
 
-def _finish(out: Path, parts: Path, windows: list[Window], sensor_size, attrs: dict, keep_parts: bool) -> None:
-    _assemble(out, parts, windows, sensor_size, attrs)
+def _finish(out: Path, parts: Path, windows: list[Window], sensor_size, attrs: dict, keep_parts: bool,
+            extra_specs: dict | None = None) -> None:
+    _assemble(out, parts, windows, sensor_size, attrs, extra_specs)
     if not keep_parts:
         shutil.rmtree(parts, ignore_errors=True)
 
@@ -581,11 +583,13 @@ def run_windows(solver: Callable, source: EventSource, windows, out: str | os.Pa
 def run_records(record_of: Callable[[int, Window], WindowRecord], windows, out: str | os.PathLike,
                 sensor_size: tuple[int, int], *, attrs: dict | None = None, resume: bool = False,
                 overwrite: bool = False, progress: bool = True, desc: str = "windows",
-                command: str = "cmax", keep_parts: bool = False) -> RunReport:
+                command: str = "cmax", keep_parts: bool = False, extra_specs: dict | None = None) -> RunReport:
     """Write the result file ``out`` from ``record_of(k, window)`` for every window not done yet, in this
     process and in order: the part files, resume rules and atomic assembly of :func:`run_windows`, for work
     that is not a per-window solver of the window's own events (a network reading its own input, e.g.
     :func:`learned.predict.predict`). ``command`` names the command in the resume / overwrite hints.
+    ``extra_specs`` (``{name: (shape, dtype)}``) declares the records' extra arrays, so that the file has
+    them, with those dtypes, even without windows; otherwise they are taken from the parts.
 
     Raises:
         DriverError: as :func:`run_windows` for existing output, parts or results of other settings. An
@@ -613,13 +617,16 @@ def run_records(record_of: Callable[[int, Window], WindowRecord], windows, out: 
                                   f"[{record.event_i0}, {record.event_i1}), not for {windows[k]}")
             _write_part(parts, k, record)
             bar.update(1)
-    _finish(out, parts, windows, sensor_size, attrs, keep_parts)
+    _finish(out, parts, windows, sensor_size, attrs, keep_parts, extra_specs)
     return RunReport(out, len(windows), len(todo), len(done_ks), time.perf_counter() - start)
 
 
-def _assemble(out: Path, parts: Path, windows: list[Window], sensor_size, attrs: dict) -> None:
+def _assemble(out: Path, parts: Path, windows: list[Window], sensor_size, attrs: dict,
+              extra_specs: dict | None = None) -> None:
+    """The result file from the parts; the extra arrays as ``extra_specs`` declares them (``{name: (shape,
+    dtype)}``), else as the parts hold them (their shapes must agree, dtypes are promoted)."""
     specs: dict = {}
-    for k in range(len(windows)):
+    for k in range(len(windows) if extra_specs is None else 0):
         with np.load(_part_path(parts, k), allow_pickle=False) as z:
             for key in z.files:
                 if key.startswith("extra."):
@@ -631,6 +638,6 @@ def _assemble(out: Path, parts: Path, windows: list[Window], sensor_size, attrs:
                                           f"in window {k} but {specs[name][0]} before; parts kept in {parts}")
                     else:
                         specs[name] = (arr.shape, np.result_type(specs[name][1], arr.dtype))
-    with ResultWriter(out, len(windows), sensor_size, attrs, specs) as writer:
+    with ResultWriter(out, len(windows), sensor_size, attrs, specs if extra_specs is None else extra_specs) as writer:
         for k in range(len(windows)):
             writer.write(k, _read_part(_part_path(parts, k)))

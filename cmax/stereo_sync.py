@@ -21,7 +21,7 @@ keeps its span but not its clock, which only this check sees.
 Measured with ``python benchmarks/stereo_sync.py`` on the simulator's sequences, the right stream shifted by
 -50 to +80 ms (2026-12-14; ``benchmarks/README.md``, "Stereo synchronisation check"). On the eight
 full-scale 2-3 s sequences of ``benchmarks/stereo_depth.py`` (seeds 1-4) and the half-scale drive s23, the
-estimate is within 2 ms of the shift indoors and within 12 ms on the drives. On shorter (1.5-2 s) half
+estimate is within 2 ms of the shift indoors and within 15 ms on the drives. On shorter (1.5-2 s) half
 and quarter-scale drives an unshifted pair reads +18 to +23 ms with a broad peak: the drives' event rates
 are not the same function of time in both cameras (their views differ by the baseline; the cause was not
 pinned down). Hence the default tolerance of 40 ms, at which no unshifted or 20 ms-shifted pair was
@@ -113,8 +113,9 @@ def event_span(data: MvsecData) -> tuple[float, float]:
 
 def estimate_stereo_offset(left: MvsecData, right: MvsecData, max_lag_s: float = MAX_LAG_S) -> StereoOffset | None:
     """The right camera's time offset from the left's by the correlation of their event rates (module
-    docstring), or None when the cameras share too little time (under ``2 max_lag_s`` + 0.3 s + the
-    filters' edges) or too few events (under 2,000 on either side in the stretches used)."""
+    docstring), or None when the cameras share too little time (under ``2 max_lag_s`` + :data:`MIN_CORE_S`
+    (0.5 s) + the filters' edges (2 x 145 ms): about 1.09 s at the defaults) or too few events (under
+    2,000 on either side in the stretches used)."""
     if not max_lag_s > 0:
         raise ValueError(f"max_lag_s must be > 0, got {max_lag_s}")
     if left.num_events < 2 or right.num_events < 2:

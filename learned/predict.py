@@ -76,15 +76,15 @@ def network_record(t0_s: float, t1_s: float, e0: int, e1: int, flow: np.ndarray,
                         event_i0=e0, event_i1=e1, extras=extras)
 
 
-def write_network_result(record_of, windows, out: Path, sensor_size, attrs: dict, resume: bool,
+def write_network_result(record_of, windows, out: Path, sensor_size, attrs: dict, specs: dict, resume: bool,
                          progress: bool) -> Path:
     """The predictors' result file from ``record_of(k, window)`` (:func:`cmax.driver.run_records`: a part file
     per window in ``<out>.parts/``, assembled atomically at the end). ``resume``: continue an interrupted run
     with the same checkpoint, data and settings (or keep its finished file); otherwise an existing result and
-    parts are replaced."""
+    parts are replaced. ``specs``: the extra arrays, ``{name: (shape, dtype)}``."""
     try:
         return run_records(record_of, windows, out, sensor_size, attrs=attrs, resume=resume, overwrite=not resume,
-                           progress=progress, desc="predict", command="cmax predict").path
+                           progress=progress, desc="predict", command="cmax predict", extra_specs=specs).path
     except DriverError as exc:
         raise ValueError(str(exc)) from exc
 
@@ -182,7 +182,8 @@ def predict(checkpoint: str | os.PathLike, data_file: str | os.PathLike, dt: int
                     flow[:, y0:y0 + ch, x0:x0 + cw] = uv * (bins - 1) / (tn1 - tn0)
             return network_record(t0, t1, e0, e1, flow, status, start, extras)
 
-        write_network_result(record_of, windows, out, (big_h, big_w), attrs, resume, progress)
+        specs = {"input_t0_s": ((), np.float64), "input_t1_s": ((), np.float64), "input_num_events": ((), np.int64)}
+        write_network_result(record_of, windows, out, (big_h, big_w), attrs, specs, resume, progress)
     finally:
         data.close()
     return out

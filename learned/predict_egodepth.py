@@ -197,7 +197,11 @@ def predict_egodepth(checkpoint: str | os.PathLike, data_file: str | os.PathLike
                     extras["pose_translation_m"] = pose[0, 3:].numpy()
             return network_record(t0, t1, e0, e1, flow, status, start, extras)
 
-        write_network_result(record_of, windows, out, (big_h, big_w), attrs, resume, progress)
+        specs = {"angular_velocity_rad_per_s": ((3,), np.float64), "linear_velocity": ((3,), np.float64),
+                 "depth_m": ((big_h, big_w), np.float32), "pose_euler_rad": ((3,), np.float64),
+                 "pose_translation_m": ((3,), np.float64), "input_t0_s": ((), np.float64),
+                 "input_t1_s": ((), np.float64), "input_num_events": ((), np.int64)}
+        write_network_result(record_of, windows, out, (big_h, big_w), attrs, specs, resume, progress)
     finally:
         data.close()
     return out

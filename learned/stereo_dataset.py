@@ -101,6 +101,7 @@ def check_stereo_file(left_path: str | os.PathLike, right_path: str | os.PathLik
             streams whose first / last times differ by more than ``max_time_offset_s``, or whose event rates
             clearly follow each other more than ``max_sync_offset_s`` apart
             (:func:`cmax.stereo_sync.check_stereo_sync`; ``inf``: not checked).
+        ValueError: ``max_sync_offset_s`` not > 0.
 
     Warns (UserWarning) of a stretch of time where the right camera has under a tenth of its share of
     events (:func:`_right_gap`: a gap in its stream, which leaves the samples there without a right view).

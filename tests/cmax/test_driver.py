@@ -241,10 +241,11 @@ def test_resume_with_existing_parts_in_parallel(tmp_path):
         (parts / f"{k:07d}.npz").unlink()
     (parts / "0000002.npz").write_bytes(b"garbage")  # unreadable part: solved again (with a warning)
     log = tmp_path / "calls.txt"
-    with pytest.warns(UserWarning, match="computing window 2 again"):
+    with pytest.warns(UserWarning, match="computing window 2 again") as caught:
         report = run_windows(
             partial(fake_solver, log=log), source, windows, out, resume=True, jobs=2, progress=False
         )
+    assert [w.filename for w in caught if "again" in str(w.message)] == [__file__]  # names the caller
     assert report.computed == 5 and report.reused == 5
     assert sorted(_calls(log)) == sorted(windows[k].t0_s for k in (1, 2, 4, 5, 9))
     _assert_same_files(out, ref)
@@ -443,3 +444,48 @@ def test_invalid_event_values_flag_their_window_and_the_run_goes_on(tmp_path, ki
     assert not r.flow_px_per_s[1].any() and np.isnan(r.loss_after[1])
     s = summarize(r)
     assert s["status_counts"] == {"invalid_events": 1} and s["first_messages"] == {"invalid_events": (1, r.status[1])}
+
+
+def test_run_records_writes_resumes_and_checks_its_records(tmp_path):
+    from cmax.driver import run_records
+    from cmax.result_file import WindowRecord
+
+    windows = [(0.1 * k, 0.1 * k + 0.1, 10 * k, 10 * k + 10) for k in range(5)]
+    done = []
+
+    def record_of(k, w, stop_at=None):
+        if k == stop_at:
+            raise KeyboardInterrupt
+        done.append(k)
+        flow = np.full((2, 3, 4), float(k), np.float32)
+        return WindowRecord(w.t0_s, w.t1_s, flow, np.nan, np.nan, 0.0, 0, w.e1 - w.e0, "ok", w.e0, w.e1,
+                            {"score": float(k) / 2})
+
+    out = tmp_path / "r.h5"
+    specs = {"score": ((), np.float32), "unused": ((2,), np.int64)}
+    with pytest.raises(KeyboardInterrupt):
+        run_records(partial(record_of, stop_at=3), windows, out, (3, 4), attrs={"a": 1}, progress=False,
+                    extra_specs=specs)
+    assert not out.exists() and sorted(p.name for p in parts_dir_for(out).glob("*.npz")) == [
+        "0000000.npz", "0000001.npz", "0000002.npz"]
+    with pytest.raises(DriverError, match=r"holds parts of an unfinished run.*`cmax x --resume`"):
+        run_records(record_of, windows, out, (3, 4), attrs={"a": 1}, progress=False, command="cmax x")
+    with pytest.raises(DriverError, match="either resume or overwrite"):
+        run_records(record_of, windows, out, (3, 4), resume=True, overwrite=True, progress=False)
+    with pytest.raises(DriverError, match=r"other windows or settings \(differences: attrs.a\)"):
+        run_records(record_of, windows, out, (3, 4), attrs={"a": 2}, resume=True, progress=False)
+    done.clear()
+    report = run_records(record_of, windows, out, (3, 4), attrs={"a": 1}, resume=True, progress=False,
+                         extra_specs=specs)
+    assert done == [3, 4] and (report.computed, report.reused) == (2, 3) and not parts_dir_for(out).exists()
+    r = read_result(out)
+    np.testing.assert_array_equal(r.flow_px_per_s[:, 0, 0, 0], np.arange(5))
+    assert r.extras["score"].dtype == np.float32 and r.extras["score"].tolist() == [0, 0.5, 1, 1.5, 2]
+    assert r.extras["unused"].tolist() == [[-1, -1]] * 5  # declared, never written: the fill value
+    # declared extras are there with no window at all
+    empty = run_records(record_of, [], tmp_path / "e.h5", (3, 4), progress=False, extra_specs=specs).path
+    assert read_result(empty).extras["score"].shape == (0,)
+    # a record for another window is refused, naming both
+    with pytest.raises(DriverError, match=r"window 1: the record is for \[0.0, 0.1\)"):
+        run_records(lambda k, w: record_of(0, Window(*windows[0])), windows, tmp_path / "w.h5", (3, 4),
+                    progress=False)

@@ -137,7 +137,9 @@ def test_a_simulated_pair_and_its_right_stream_shifted_by_50_ms(sim, tmp_path, c
 def test_a_real_recording_split_in_two_is_not_refused(tmp_path):
     """The DAVIS 346 sample (one camera, 2.4 s, a 25 Hz component in its rate) split at random into a
     left and a right half: the same clock, but little common rate change survives the filters. The
-    chance peaks (about 40 ms away) must not read as an offset."""
+    chance peaks (about 40 ms away) must not read as an offset. (One recording: it guards against a
+    false refusal of this one, which the 4-sigma rule avoids and a 3-sigma one nearly did not, not the
+    false-refusal rate in general.)"""
     z = np.load(Path(__file__).resolve().parents[1] / "data" / "davis346_sample.npz")
     rows = np.stack([z["x"], z["y"], z["t"] * 1e-6, np.where(z["p"], 1.0, -1.0)], axis=1).astype(np.float64)
     rows = rows[np.argsort(rows[:, 2], kind="stable")]
@@ -148,3 +150,42 @@ def test_a_real_recording_split_in_two_is_not_refused(tmp_path):
     with MvsecData(path, "left") as lf, MvsecData(path, "right") as rf:
         est = check_stereo_sync(lf, rf)
     assert est is not None and est.correlation < est.required_correlation  # inconclusive, so passed
+
+
+def _noisy_pair(tmp_path, name, seconds, seed, shift_bins=70, noise=1.3):
+    """Poisson events of one rate plus, in each camera, an independent rate of its own (``noise`` times
+    as strong): the same clock up to ``shift_bins``, but correlated only in part."""
+    rng = np.random.default_rng(seed)
+    common = _rate_profile(40 + seed, seconds)
+    left = rng.poisson(common + noise * _rate_profile(50 + seed, seconds))
+    right = rng.poisson(common + noise * _rate_profile(60 + seed, seconds))
+    return _pair(tmp_path, name, _events(left, 1), _events(right, 2, shift_bins))
+
+
+def test_each_condition_of_a_refusal_is_needed(tmp_path):
+    from cmax.stereo_sync import MARGIN, MIN_CORRELATION
+
+    # a rate with a strong 25 ms period, shifted by exactly 60 ms: the correlation is 1 there, but
+    # nearly as high at lags within the tolerance (10 and 35 ms, a whole number of periods from 60),
+    # so the margin is not met and the pair passes
+    t = np.arange(3000) * BIN_S
+    counts = np.round(40 * (1 + 0.8 * np.sin(2 * np.pi * t / 0.025))
+                      * (_rate_profile(21, 3.0) / 40) ** 0.3).astype(int)
+    path = _pair(tmp_path, "periodic", _events(counts, 2), _events(counts, 2, 60))
+    with MvsecData(path, "left") as lf, MvsecData(path, "right") as rf:
+        est = check_stereo_sync(lf, rf)
+    assert est.offset_s == pytest.approx(0.06) and est.correlation == pytest.approx(1.0)
+    assert est.correlation >= est.required_correlation and est.correlation - est.best_within(0.04) < MARGIN
+    # a 70 ms shift of partly correlated rates over 2 s: a clear peak (margin met, correlation above
+    # MIN_CORRELATION) but under what chance reaches over so short a recording: passes ...
+    path = _noisy_pair(tmp_path, "short_noisy", 2.0, 0)
+    with MvsecData(path, "left") as lf, MvsecData(path, "right") as rf:
+        est = check_stereo_sync(lf, rf)
+    assert est.offset_s == pytest.approx(0.07, abs=2e-3)
+    assert MIN_CORRELATION <= est.correlation < est.required_correlation
+    assert est.correlation - est.best_within(0.04) >= MARGIN
+    # ... while the same over 10 s (three stretches) is refused
+    path = _noisy_pair(tmp_path, "long_noisy", 10.0, 0)
+    with MvsecData(path, "left") as lf, MvsecData(path, "right") as rf, \
+            pytest.raises(MvsecFormatError, match=r"offset of \+(69|7[01]) ms"):
+        check_stereo_sync(lf, rf)

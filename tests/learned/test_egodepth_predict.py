@@ -35,6 +35,10 @@ def test_result_is_consistent_and_scored_by_evaluate(trained, tmp_path):
     assert res.attrs["method"] == "learned_egodepth" and res.ok.all() and len(res) > 3
     for key in ("angular_velocity_rad_per_s", "linear_velocity", "depth_m", "pose_euler_rad", "pose_translation_m"):
         assert key in res.extras and np.all(np.isfinite(res.extras[key]))
+    assert {key: str(v.dtype) for key, v in res.extras.items()} == {
+        "angular_velocity_rad_per_s": "float64", "linear_velocity": "float64", "depth_m": "float32",
+        "pose_euler_rad": "float64", "pose_translation_m": "float64", "input_t0_s": "float64",
+        "input_t1_s": "float64", "input_num_events": "int64"}
     assert res.extras["depth_m"].shape == (len(res), 65, 86)
     fx, fy, cx, cy = 49.7689951222694, 49.7689951222694, 43.72606266936877, 31.32803921091476
     assert res.attrs["focal_px"] == pytest.approx(fx) and res.attrs["baseline_m"] == pytest.approx(0.0999)

@@ -133,9 +133,10 @@ def test_an_interrupted_prediction_resumes_to_the_same_file(setup, tmp_path, mon
     a, b = read_result(whole), read_result(out)
     np.testing.assert_array_equal(a.flow_px_per_s, b.flow_px_per_s)
     assert a.status == b.status and a.attrs == b.attrs
+    assert {key: str(v.dtype) for key, v in b.extras.items()} == {
+        "input_t0_s": "float64", "input_t1_s": "float64", "input_num_events": "int64"}
     for key in a.extras:
         np.testing.assert_array_equal(a.extras[key], b.extras[key])
-        assert a.extras[key].dtype == b.extras[key].dtype
     calls.clear()
     assert main([*args, "--resume"]) == 0 and calls == []  # finished: kept as it is
     assert main(args) == 2 and "--overwrite" in capsys.readouterr().err
