@@ -26,6 +26,7 @@ inference time; ``num_events`` the events of the window itself; extras ``input_t
 
 from __future__ import annotations
 
+import hashlib
 import os
 import time
 from pathlib import Path
@@ -74,6 +75,16 @@ def network_record(t0_s: float, t1_s: float, e0: int, e1: int, flow: np.ndarray,
     return WindowRecord(t0_s=t0_s, t1_s=t1_s, flow_px_per_s=flow, loss_before=np.nan, loss_after=np.nan,
                         seconds=time.perf_counter() - start, iterations=0, num_events=e1 - e0, status=status,
                         event_i0=e0, event_i1=e1, extras=extras)
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """Hex SHA-256 of a file's bytes (a checkpoint's identity in the result's attributes, so that a resume
+    with another checkpoint of the same path and step is refused)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
 
 
 def write_network_result(record_of, windows, out: Path, sensor_size, attrs: dict, specs: dict, resume: bool,
@@ -156,6 +167,7 @@ def predict(checkpoint: str | os.PathLike, data_file: str | os.PathLike, dt: int
         attrs = {"method": "learned_flow", "source_file": str(data_file.resolve()), "camera": camera,
                  "input_format": "mvsec", "windowing": "frames", "dt_frames": dt, "frame_step": int(frame_step),
                  "checkpoint": str(Path(checkpoint).resolve()), "checkpoint_step": int(ckpt["step"]),
+                 "checkpoint_sha256": file_sha256(checkpoint),
                  "network": dict(ckpt["arch"]), "input_num_events": count, "region": region,
                  "flow_region": [x0, y0, cw, ch], "flow_outside_region": "zero" if region == "crop" else "none",
                  "network_input_size": [in_h, in_w],

@@ -41,7 +41,14 @@ from cmax.mvsec import MvsecData
 from cmax.result_file import WindowRecord
 
 from .egodepth_geometry import flow_from_disparity_pose, pose_to_relative_motion, rotation_matrix_to_rotvec
-from .predict import check_predict_args, input_count, network_record, window_input, write_network_result
+from .predict import (
+    check_predict_args,
+    file_sha256,
+    input_count,
+    network_record,
+    window_input,
+    write_network_result,
+)
 from .train_egodepth import egodepth_model_from_checkpoint, load_egodepth_checkpoint, load_stereo_cameras
 from .volume import event_volume
 
@@ -147,7 +154,8 @@ def predict_egodepth(checkpoint: str | os.PathLike, data_file: str | os.PathLike
         attrs = {"method": "learned_egodepth", "source_file": str(data_file.resolve()), "camera": "left",
                  "input_format": "mvsec", "windowing": "frames", "dt_frames": dt, "frame_step": int(frame_step),
                  "checkpoint": str(Path(checkpoint).resolve()), "checkpoint_step": int(ckpt["step"]),
-                 "network": dict(ckpt["arch"]), "input_num_events": count, "region": region,
+                 "checkpoint_sha256": file_sha256(checkpoint), "network": dict(ckpt["arch"]),
+                 "input_num_events": count, "region": region,
                  "pose_region": [x0, y0, cw, ch] if region == "crop" else [0, 0, big_w, big_h],
                  "network_input_size": [pad_h, pad_w], "calibration": calib_source, "baseline_m": baseline,
                  "focal_px": cam.fx, "linear_velocity_unit": "m/s", "depth_unit": "m",

@@ -141,3 +141,19 @@ def test_an_interrupted_prediction_resumes_to_the_same_file(setup, tmp_path, mon
     assert main([*args, "--resume"]) == 0 and calls == []  # finished: kept as it is
     assert main(args) == 2 and "--overwrite" in capsys.readouterr().err
     assert main([*args, "--overwrite"]) == 0 and len(calls) == n
+
+
+def test_a_resume_with_another_checkpoint_at_the_same_path_is_refused(setup, tmp_path):
+    import shutil
+
+    paths, ckpt_path = setup
+    ckpt = tmp_path / "checkpoint.pt"
+    shutil.copy(ckpt_path, ckpt)
+    out = predict(ckpt, paths["data"], 4, tmp_path / "p.h5", progress=False)
+    assert read_result(out, load_flow=False).attrs["checkpoint_step"] == 1
+    state = torch.load(ckpt, weights_only=False)
+    name = next(iter(state["model"]))
+    state["model"][name] = state["model"][name] + 1.0  # other weights, same step and path
+    torch.save(state, ckpt)
+    with pytest.raises(ValueError, match=r"other windows or settings \(differences: attrs\.checkpoint_sha256\)"):
+        predict(ckpt, paths["data"], 4, out, progress=False, resume=True)
