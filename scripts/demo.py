@@ -326,7 +326,7 @@ def _run_sequence(name: str, paths: dict, out: Path, checkpoint: Path, jobs: int
         outdoor = name.startswith("outdoor") or "driving" in name
         count = "15000" if dt == 1 and not outdoor else "30000"  # the paper: 15,000 indoors, 30,000 outdoors
         _cmax(["predict", "--checkpoint", str(checkpoint), "--data", data, "--dt", str(dt), "--out", str(pred),
-               "--num-events", count, "--full-sensor", *quiet], f"the network on {name}, dt = {dt}")
+               "--num-events", count, "--full-sensor", "--overwrite", *quiet], f"the network on {name}, dt = {dt}")
         results[(METHOD_NET, dt)] = pred
     _evaluate_all(name, paths, results, out, progress, all_windows, figures)
     return results
@@ -344,7 +344,8 @@ def _run_egodepth(name: str, paths: dict, out: Path, checkpoint: Path, jobs: int
            *quiet], f"the stereo egomotion solver on {name}")
     results[(METHOD_EGODEPTH, 1)].unlink(missing_ok=True)
     _cmax(["predict", "--model", "egodepth", "--checkpoint", str(checkpoint), "--data", data, "--dt", "1",
-           "--out", str(results[(METHOD_EGODEPTH, 1)]), "--full-sensor", "--calib", str(paths["calib"]), *quiet],
+           "--out", str(results[(METHOD_EGODEPTH, 1)]), "--full-sensor", "--calib", str(paths["calib"]), "--overwrite",
+           *quiet],
           f"the egomotion + depth network on {name}")
     stats = checkpoint.with_name(checkpoint.stem + "_training_stats.json")
     results[(METHOD_BASELINE, 1)] = runs / "baseline_dt1.h5"
