@@ -39,7 +39,7 @@ import numpy as np
 
 from .mvsec import MvsecData, MvsecFormatError
 
-__all__ = ["StereoOffset", "check_stereo_sync", "estimate_stereo_offset", "event_span", "SYNC_TOLERANCE_S"]
+__all__ = ["StereoOffset", "check_stereo_sync", "estimate_stereo_offset", "event_span", "sync_note", "SYNC_TOLERANCE_S"]
 
 BIN_S = 1e-3
 SMOOTH_S = 0.01
@@ -182,3 +182,16 @@ def check_stereo_sync(left: MvsecData, right: MvsecData, tolerance_s: float = SY
             f"{est.segments} stretch(es), {est.seconds:.1f} s): the cameras' clocks are not synchronised "
             "(shift one stream's times, or raise the tolerance)")
     return est
+
+
+def sync_note(est: StereoOffset | None, tolerance_s: float = SYNC_TOLERANCE_S) -> str:
+    """One line on what :func:`check_stereo_sync` found, for a pair it let through: not checked (``est``
+    None: too short, too few events, or the check off), inconclusive, or the offset within the tolerance."""
+    if est is None:
+        return "the cameras' clocks were not checked (too little shared time or too few events, or the check off)"
+    if est.correlation < est.required_correlation:
+        return (f"the cameras' clocks could not be checked: their event rates correlate at most "
+                f"{est.correlation:.2f}, under the {est.required_correlation:.2f} a conclusive estimate needs "
+                f"over {est.seconds:.1f} s")
+    return (f"the cameras' event rates agree within {tolerance_s * 1e3:g} ms (estimated offset "
+            f"{est.offset_s * 1e3:+.0f} ms, correlation {est.correlation:.2f})")

@@ -72,7 +72,7 @@ from cmax.result_file import (
     summarize,
 )
 from cmax.stereo import DEPTH_METHODS, DEPTH_SAMPLINGS, MATCH_WINDOWS
-from cmax.stereo_sync import SYNC_TOLERANCE_S, check_stereo_sync
+from cmax.stereo_sync import SYNC_TOLERANCE_S, check_stereo_sync, sync_note
 from eval.evaluate import EvaluationError, evaluate_flow
 from eval.protocols import PROTOCOLS
 from eval.tables import FLOW_SEQUENCES, TableError, load_results, results_tables, tables_from_dirs, write_text_atomic
@@ -320,9 +320,11 @@ def _check_right_events(right: MvsecData, left: MvsecData, max_offset_s: float) 
             raise CliError(f"--method stereo-egomotion needs the right camera's events: {right.path}: "
                            "davis/right/events holds no events")
         try:
-            check_stereo_sync(left, right, max_offset_s)
+            est = check_stereo_sync(left, right, max_offset_s)
         except MvsecFormatError as exc:
             raise CliError(f"--method stereo-egomotion: {exc} (--stereo-max-offset-ms)") from exc
+        if math.isfinite(max_offset_s):
+            print(f"cmax: note: {sync_note(est, max_offset_s)}", file=sys.stderr)
     finally:
         right.close()  # the solver's workers reopen their files lazily
         left.close()

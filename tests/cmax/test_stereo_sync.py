@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from cmax.mvsec import MvsecData, MvsecFormatError, write_mvsec_data
-from cmax.stereo_sync import BIN_S, check_stereo_sync, estimate_stereo_offset
+from cmax.stereo_sync import BIN_S, check_stereo_sync, estimate_stereo_offset, sync_note
 from eval.simulator import simulate
 from learned.stereo_dataset import check_stereo_file
 from scripts.cli import main
@@ -71,6 +71,9 @@ def test_independent_poisson_streams_of_one_rate_give_the_offset(tmp_path):
             assert est.offset_s == pytest.approx(shift_ms * 1e-3, abs=2e-3)
             if abs(shift_ms) <= 40:
                 assert check_stereo_sync(lf, rf).offset_s == est.offset_s  # within the tolerance: passes
+                assert re.fullmatch(rf"the cameras' event rates agree within 40 ms \(estimated offset "
+                                    rf"{re.escape(f'{shift_ms:+d}')} ms, correlation 0\.\d\d\)",
+                                    sync_note(est, 0.04))
             else:
                 with pytest.raises(MvsecFormatError, match=rf"{path.name}: davis/right/events: .*"
                                    rf"offset of {re.escape(f'{shift_ms:+d}')} ms .*not synchronised"):
@@ -88,6 +91,8 @@ def test_unrelated_or_short_streams_are_not_refused(tmp_path):
     with MvsecData(path, "left") as lf, MvsecData(path, "right") as rf:
         est = check_stereo_sync(lf, rf)  # no error: nothing says the clocks differ
         assert est.correlation < est.required_correlation
+        assert sync_note(est).startswith("the cameras' clocks could not be checked: their event rates correlate")
+    assert sync_note(None).startswith("the cameras' clocks were not checked")
     short = _events(rng.poisson(_rate_profile(12, 0.6)), 13)
     path = _pair(tmp_path, "short", short, short)
     with MvsecData(path, "left") as lf, MvsecData(path, "right") as rf:
