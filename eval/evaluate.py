@@ -44,7 +44,8 @@ Output, in ``out_dir`` (written atomically; nothing half-written):
                           "n_windows_total", "status_counts"},      # absent if no window was scored
      "windows": [{"k", "frame", "t0_s", "t1_s", "status", "aee", "outlier_pct", "n_pixels",
                   "n_events"}, ...],                                # NaN written as null
-     "egomotion": {"arpe_deg", "arre_rad", "arre_norm", "n_windows"},   # when the result has velocities
+     "egomotion": {"arpe_deg", "arre_rad", "arre_norm", "n_windows",    # when the result has velocities
+                   "arpe_n_windows"},            # only where fewer windows have a translation to score
      "depth": {"10": m, "20": m, "30": m}, "depth_details": {...},      # when the result has metric depth
      "depth_scale_aligned": {"10": m, ...},   # instead, for a relative (monocular) inverse depth
      "figures": ["figures/window_00012.png", ...]}
@@ -78,9 +79,12 @@ Optional depth and egomotion (used when the result file has these extra per-wind
   the direction is scored): the camera's velocity in its own frame at ``t0``, constant over the
   window, so the predicted relative pose is ``R = exp(hat(w) (t1 - t0))``, ``t = v (t1 - t0)``; compared
   with ``inv(T_w_c(t0)) T_w_c(t1)`` of the GT poses (interpolated, :func:`eval.metrics.pose_at`):
-  ARRE (rotation-angle norm) and, with ``linear_velocity``, ARPE. Without ``linear_velocity`` the
-  ``egomotion`` entry is replaced by ``rotation`` (``arre_rad`` only), which the tables show with an
-  empty ARPE cell.
+  ARRE (rotation-angle norm) and, with ``linear_velocity``, ARPE. The ARPE is over the windows where both
+  the predicted and the GT translation are nonzero (``arpe_n_windows`` where that is fewer than
+  ``n_windows``); the ARRE is over every window. Without ``linear_velocity``, or with none of its
+  translations scoreable (a zero-translation baseline; a camera that only rotates, then with
+  ``arpe_n_windows`` 0), the ``egomotion`` entry is replaced by ``rotation`` (``arre_rad`` only), which the
+  tables show with an empty ARPE cell.
 """
 
 from __future__ import annotations
@@ -598,22 +602,27 @@ def _evaluate_egomotion(inp: _Inputs, ks: list[int]) -> dict | None:
             continue
         T0, T1 = pose_at(pts, poses, t0), pose_at(pts, poses, t1)
         rel = relative_pose(T0, T1)
-        if vk is not None and (np.linalg.norm(vk) == 0 or np.linalg.norm(rel[:3, 3]) == 0):
-            continue
         r_pred.append(_rotvec_to_matrix(wk * (t1 - t0)))
         r_gt.append(rel[:3, :3])
-        if vk is not None:
-            t_pred.append(vk * (t1 - t0))
-            t_gt.append(rel[:3, 3])
         used.append(k)
-        traj.append((t0, t1, T0, T1, r_pred[-1], None if vk is None else t_pred[-1]))
+        # the translation direction is defined only where both translations are nonzero (a zero-velocity
+        # prediction, or a camera that only rotates); the rotation is scored either way
+        step = np.zeros(3) if vk is None else vk * (t1 - t0)
+        if np.linalg.norm(step) > 0 and np.linalg.norm(rel[:3, 3]) > 0:
+            t_pred.append(step)
+            t_gt.append(rel[:3, 3])
+        traj.append((t0, t1, T0, T1, r_pred[-1], step))
     if not used:
         return {"rotation": {"arre_rad": None, "n_windows": 0}}
     out = {"arre_rad": arre_rad(np.array(r_pred), np.array(r_gt), "angle"), "arre_norm": "angle",
            "n_windows": len(used)}
     if t_pred:
         out["arpe_deg"] = arpe_deg(np.array(t_pred), np.array(t_gt))
+        if len(t_pred) < len(used):
+            out["arpe_n_windows"] = len(t_pred)
         return {"egomotion": out, "trajectory": traj}
+    if v is not None:
+        out["arpe_n_windows"] = 0  # translations predicted, none scoreable (a zero velocity or no GT translation)
     return {"rotation": out}
 
 

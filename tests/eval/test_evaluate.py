@@ -14,7 +14,8 @@ import eval.evaluate as ev_mod
 from cmax.mvsec import MvsecData, write_mvsec_data
 from cmax.result_file import RELATIVE_INVERSE_DEPTH_UNIT, SolveResult, write_result
 from eval.evaluate import EvaluationError, evaluate_flow, match_frame_windows, sequence_name_from_path
-from eval.mvsec_gt import write_mvsec_gt
+from eval.metrics import arpe_deg, pose_at, relative_pose
+from eval.mvsec_gt import MvsecGT, write_mvsec_gt
 from eval.protocols import EvaluatedSection, FlowProtocol, get_protocol
 from eval.tables import egomotion_table, load_results
 
@@ -415,6 +416,26 @@ def test_egomotion_hook(seq, tmp_path):
     assert row.results["seq"] == (None, pytest.approx(e2["arre_rad"]))
     table = egomotion_table([row], sequences=["seq"])
     assert f"| toy | - | {e2['arre_rad']:.5f} |" in table
+    # a zero velocity (a zero-rotation / zero-translation baseline, or a camera that only rotates) has no
+    # direction: its windows still score the rotation, and the ARPE is over the others
+    v4 = v.copy()
+    v4[::2] = 0.0
+    pred4 = make_pred(tmp_path / "p4.h5", seq["data"], 1, lambda k, t0, t1: V,
+                      extras={"angular_velocity_rad_per_s": 2 * w, "linear_velocity": v4 + 0.1 * (v4 != 0)})
+    e4 = run(seq, pred4, tmp_path / "out4")["egomotion"]
+    assert e4["n_windows"] == 16 and e4["arpe_n_windows"] == 8
+    assert e4["arre_rad"] == pytest.approx(e2["arre_rad"])
+    with MvsecGT(seq["gt"]) as g:
+        pts, poses = g.pose_ts, g.poses()
+    t_gt = [relative_pose(pose_at(pts, poses, t0), pose_at(pts, poses, t1))[:3, 3] for t0, t1, *_ in windows]
+    assert e4["arpe_deg"] == pytest.approx(arpe_deg((v4 + 0.1 * (v4 != 0))[1::2], np.array(t_gt)[1::2]))
+    assert e4["arpe_deg"] > 0.1
+    pred5 = make_pred(tmp_path / "p5.h5", seq["data"], 1, lambda k, t0, t1: V,
+                      extras={"angular_velocity_rad_per_s": 2 * w, "linear_velocity": 0.0 * v})
+    m5 = run(seq, pred5, tmp_path / "out5")
+    assert "egomotion" not in m5
+    assert m5["rotation"] == {"arre_rad": pytest.approx(e2["arre_rad"]), "arre_norm": "angle", "n_windows": 16,
+                              "arpe_n_windows": 0}
 
 
 def test_depth_hook(seq, tmp_path):

@@ -48,6 +48,18 @@ def test_rotation_solve_and_evaluate(sim, tmp_path, capsys):
     assert m["rotation"]["n_windows"] == ok.sum() >= len(res) - 1
     assert m["rotation"]["arre_rad"] < 0.005
     assert f"rotation: ARRE {m['rotation']['arre_rad']:.5f} rad (angle norm) over {ok.sum()} windows" in stdout
+    # against zero rotation on the same windows (cmax baseline's rotation): measured 0.0040 against 0.0091
+    # rad (the rotation here is small: the 0.005 bound alone would pass a solve that found half of it)
+    base = tmp_path / "zero.h5"
+    rc, _, err = cli(capsys, "baseline", "--like", pred, "--train-gt", sim["gt"], "--calib", sim["calib_dir"],
+                     "--out", base)
+    assert rc == 0, err
+    np.testing.assert_array_equal(read_result(base, load_flow=False).extras["angular_velocity_rad_per_s"][ok], 0.0)
+    rc, _, err = cli(capsys, "evaluate", "--data", sim["data"], "--gt", sim["gt"], "--pred", base, "--dt", 1,
+                     "--out", tmp_path / "ev0", "--no-progress", "--all-windows", "--figures", 0)
+    assert rc == 0, err
+    zero = json.loads((tmp_path / "ev0" / "metrics.json").read_text())["rotation"]["arre_rad"]
+    assert m["rotation"]["arre_rad"] < 0.5 * zero
 
 
 def test_egomotion_and_stereo_write_velocities_and_depth(sim, tmp_path, capsys):
