@@ -5,7 +5,14 @@ import pytest
 from scipy.ndimage import map_coordinates
 
 from cmax.camera import CameraError, PinholeCamera
-from cmax.egomotion import EgomotionConfig, EgomotionSolver, RotationSolver, sphere_directions
+from cmax.egomotion import (
+    EgomotionConfig,
+    EgomotionSolver,
+    RotationSolver,
+    solve_egomotion,
+    solve_rotation,
+    sphere_directions,
+)
 from cmax.events import distinct_pixels, from_arrays
 from cmax.motion_models import rigid_flow_dense
 from cmax.patch_flow import PatchFlowConfig, PatchFlowSolver
@@ -98,6 +105,10 @@ def test_rotation_recovers_3d_rotation_from_zero_start():
     # 0.0022 rad; 0.0090 while its convergence test also stopped after backtracked steps)
     r2 = RotationSolver(CAM, EgomotionConfig(search_steps=0)).solve(ev, 0.0, 1.0)
     assert np.linalg.norm(r2.angular_velocity_rad_per_s - w_true) < 0.004
+    # the one-call API (cmax.egomotion.solve_rotation) is the solver's own answer, config included
+    cfg = EgomotionConfig(search_steps=0)
+    np.testing.assert_array_equal(solve_rotation(ev, 0.0, 1.0, CAM, cfg).angular_velocity_rad_per_s,
+                                  r2.angular_velocity_rad_per_s)
 
 
 # (rigid_init, bounds on the median and max direction error (deg), median w error (rad), median flow
@@ -111,7 +122,10 @@ def test_rotation_recovers_3d_rotation_from_zero_start():
 # rotation solve it stopped short of the minimum by chance: 6.4 / 15.3 / 9.4 / 22.5 / 13.5 deg (the
 # configuration before the speed work: 7.0 / 24.5 / 28.8 deg on seeds 0-2). On the simulated driving
 # sequence the flow start is the better one (cmax.egomotion.EgomotionConfig).
-RIGID_BOUNDS = {"flow": (26.0, 30.0, 0.025, 0.25), "sweep": (28.0, 35.0, 0.012, 0.3)}
+# The direction bounds reject the plain forward answer (37 deg off). The flow start's rotation is no better
+# than zero rotation here (0.017-0.019 rad against |w_true| = 0.015), so it is not bounded; the sweep's
+# bound is below |w_true|, so zero rotation fails it.
+RIGID_BOUNDS = {"flow": (26.0, 30.0, None, 0.25), "sweep": (28.0, 35.0, 0.012, 0.3)}
 
 
 @pytest.mark.parametrize("init", sorted(RIGID_BOUNDS))
@@ -126,18 +140,28 @@ def test_rigid_motion_direction_and_depth_order(init):
     ev = _field_window(rigid_flow_dense(CAM, w_true, v_true, rho), seed=3)
     angles, w_errors, flow_errors = [], [], []
     for seed in range(5):
-        r = EgomotionSolver(CAM, EgomotionConfig(dither_seed=seed, rigid_init=init)).solve(ev, 0.0, 1.0)
+        solver = EgomotionSolver(CAM, EgomotionConfig(dither_seed=seed, rigid_init=init))
+        starts = []
+        flow_start = solver._flow_start
+        solver._flow_start = lambda *a, f=flow_start, s=starts: s.append(f(*a)) or s[-1]
+        r = solver.solve(ev, 0.0, 1.0)
         assert r.status == "ok"
+        # "flow" really starts from the rigid fit to the patch flow (it falls back to the sweep without one)
+        assert len(starts) == (init == "flow") and all(s is not None for s in starts)
         v = r.linear_velocity
         assert np.linalg.norm(v) == pytest.approx(1.0)
         angles.append(np.degrees(np.arccos(np.clip(v @ v_true, -1, 1))))
         w_errors.append(np.linalg.norm(r.angular_velocity_rad_per_s - w_true))
         flow_aee, mean = _aee(r.flow_px_per_s, rigid_flow_dense(CAM, w_true, v_true, rho))
         flow_errors.append(flow_aee / mean)
+    # the one-call API (cmax.egomotion.solve_egomotion) is the solver's own answer
+    again = solve_egomotion(ev, 0.0, 1.0, CAM, EgomotionConfig(dither_seed=4, rigid_init=init))
+    np.testing.assert_array_equal(again.linear_velocity, r.linear_velocity)
     median_deg, max_deg, w_bound, flow_bound = RIGID_BOUNDS[init]
     assert np.median(angles) < median_deg
     assert max(angles) < max_deg
-    assert np.median(w_errors) < w_bound
+    if w_bound is not None:
+        assert w_bound < np.linalg.norm(w_true) and np.median(w_errors) < w_bound
     assert np.median(flow_errors) < flow_bound
     extras = r.extra_arrays()
     # the monocular depth is the file's inverse_depth (its unit attribute says relative; cmax solve)
@@ -168,7 +192,10 @@ def test_stereo_makes_speed_and_depth_metric(method):
     # box 0.1236-0.1250 1/m, wall 0.0299-0.0300 1/m (93 % of the event pixels matched; before the
     # checks 0.945-0.991 m/s, 0.6-2.8 deg, 99 %); without the refinement the monocular direction stays 22-25
     # deg off (speed 1.16-1.36); scale: speed 1.15-1.36 m/s, box 0.136-0.145 1/m, wall 0.0305-0.0314 1/m
-    box_tol, wall_tol, speed_tol = {"matching": (0.06, 0.02, 0.15), "scale": (0.25, 0.15, 0.5)}[method]
+    # matching: the true values; scale: its measured bias (a looser bound there would pass a speed off by half)
+    (speed, speed_tol), (box, box_tol), (wall, wall_tol) = {
+        "matching": ((1.0, 0.15), (0.12, 0.06), (0.03, 0.02)),
+        "scale": ((1.25, 0.15), (0.14, 0.08), (0.031, 0.05))}[method]
     speeds, boxes, walls, angles, w_errors = [], [], [], [], []
     for seed in (0, 1, 2):
         solver = StereoEgomotionSolver(CAM, right_cam, right, config=EgomotionConfig(dither_seed=seed),
@@ -184,9 +211,9 @@ def test_stereo_makes_speed_and_depth_metric(method):
         if method == "matching":  # the refinement passed its loss test (within 1 % of the monocular loss)
             assert r.extras["stereo_motion_refined"] == 1
         w_errors.append(np.linalg.norm(r.angular_velocity_rad_per_s - w_true))
-    assert np.median(speeds) == pytest.approx(1.0, rel=speed_tol)
-    assert np.median(boxes) == pytest.approx(0.12, rel=box_tol)
-    assert np.median(walls) == pytest.approx(0.03, rel=wall_tol)
+    assert np.median(speeds) == pytest.approx(speed, rel=speed_tol)
+    assert np.median(boxes) == pytest.approx(box, rel=box_tol)
+    assert np.median(walls) == pytest.approx(wall, rel=wall_tol)
     if method == "matching":
         assert np.median(angles) < 6.0 and np.median(w_errors) < 0.005
         plain = StereoEgomotionSolver(CAM, right_cam, right, refine_motion=False).solve(left, 0.0, 1.0)

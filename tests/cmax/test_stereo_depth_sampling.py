@@ -61,7 +61,7 @@ def test_reading_the_depth_at_the_start_explains_a_motion_whose_depth_is_the_sta
     the depth map of the window's start and the true flow, reading it where each event was at the start
     gives the true motion a lower loss (measured 4.3 / 4.8 % lower on seeds 5 / 6; this is what tells the two
     readings apart), and the refinement from half the true motion ends near the truth (a check that the
-    option refines at all: measured 0.05 / 0.81 deg, and 0.87 / 0.59 at the pixel)."""
+    option refines at all: from 17 deg off, measured 0.05 / 0.61 deg, and 0.82 / 0.81 at the pixel)."""
     right_cam, *_ = _pair()
     w_true, v_true = np.zeros(3), np.array([0.0, 0.0, 1.0])
     yy, _ = np.mgrid[0:SHAPE[0], 0:SHAPE[1]]
@@ -76,8 +76,11 @@ def test_reading_the_depth_at_the_start_explains_a_motion_whose_depth_is_the_sta
         fun = solver._rigid_objective(win, rho, solver.refine_max_events, depth_flow=flow, tau_ref=0.0)[0]
         at_truth[mode] = fun(theta, grad=False)
     assert at_truth["reference"] < 0.98 * at_truth["pixel"]
-    out = solver.refine_with_depth(events, 0.0, 1.0, rho, 0.5 * w_true, 0.5 * v_true, depth_flow=flow)
-    assert _angle_deg(out[1], v_true) < 2.0
+    # from half the speed, 17 deg off the true direction (measured: 0.05 / 0.61 deg, |v| 0.90 / 0.90)
+    start = 0.5 * np.array([np.sin(0.3), 0.0, np.cos(0.3)])
+    out = solver.refine_with_depth(events, 0.0, 1.0, rho, np.zeros(3), start, depth_flow=flow)
+    assert _angle_deg(out[1], v_true) < 2.0 < _angle_deg(start, v_true)
+    assert 0.75 < np.linalg.norm(out[1]) < 1.1 and np.linalg.norm(out[0]) < 0.005
     with pytest.raises(ValueError, match="depth_flow"):
         solver.refine_with_depth(events, 0.0, 1.0, rho, w_true, v_true, depth_flow=flow[:, :10])
 
@@ -87,11 +90,15 @@ def test_refine_window_reads_the_right_window_itself_and_returns_the_rigid_flow(
     from ``right_source``, the answer's dense flow the rigid flow of that motion and the depth."""
     right_cam, w_true, v_true, rho, left, right = _pair()
     solver = StereoEgomotionSolver(CAM, right_cam, right, refine_search_keep=0)
-    w, v, loss, flow = solver.refine_window(left, 0.0, 1.0, rho, np.zeros(3), 0.5 * v_true)
-    assert _angle_deg(v, v_true) < 4.0 and np.isfinite(loss) and flow.dtype == np.float32
+    # from zero rotation and a direction 37 deg off (measured: 0.90 deg, |w - w_true| 0.0011 of |w_true| 0.054)
+    start = np.array([0.0, 0.0, 1.0])
+    w, v, loss, flow = solver.refine_window(left, 0.0, 1.0, rho, np.zeros(3), start)
+    assert _angle_deg(v, v_true) < 3.0 and np.linalg.norm(w - w_true) < 0.005
+    assert np.linalg.norm(v) == pytest.approx(1.0, rel=0.1)
+    assert np.isfinite(loss) and flow.dtype == np.float32
     np.testing.assert_allclose(flow, rigid_flow_dense(CAM, w, v, rho).astype(np.float32), rtol=1e-6, atol=1e-4)
     # the same as refine_with_depth given the right window
-    same = solver.refine_with_depth(left, 0.0, 1.0, rho, np.zeros(3), 0.5 * v_true, right_events=right)
+    same = solver.refine_with_depth(left, 0.0, 1.0, rho, np.zeros(3), start, right_events=right)
     np.testing.assert_allclose(same[1], v)
     empty = StereoEgomotionSolver(CAM, right_cam, right.slice_time(5.0, 6.0), refine_search_keep=0)
     assert empty.refine_window(left, 0.0, 1.0, rho, np.zeros(3), 0.5 * v_true) is None

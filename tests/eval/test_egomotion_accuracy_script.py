@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
@@ -35,7 +36,12 @@ def test_rows_means_and_settings(folder, capsys):
     # dt = 1 on this small, slow drive: every window is flagged no_motion, so nothing is scored (nan)
     assert rows[1][2] == "0 / 4" and rows[1][3] == rows[1][5] == "nan"
     arpe = float(rows[0][3])
-    assert 0 <= arpe <= 180 and rows[0][2] != "0 / 4"
+    assert rows[0][2] != "0 / 4"
+    # the row's figures are the case's metrics.json
+    m = json.loads((folder / "sim_outdoor_driving_s1_dt4_egomotion_sweep_eval" / "metrics.json").read_text())
+    assert arpe == pytest.approx(m["egomotion"]["arpe_deg"], abs=0.006)
+    assert float(rows[0][4]) == pytest.approx(m["egomotion"]["arre_rad"], abs=6e-5)
+    assert float(rows[0][5]) == pytest.approx(m["sequence_metrics"]["aee"], abs=0.006)
     mean = _rows(out, "| mean |")[0]  # over the scored cases only
     assert float(mean[3]) == pytest.approx(arpe, abs=0.006)
     res = read_result(folder / "sim_outdoor_driving_s1_dt4_egomotion_sweep.h5", load_flow=False)
@@ -48,7 +54,8 @@ def test_rotation_has_no_arpe(folder, capsys):
                  "--method", "rotation"]) == 0
     out = capsys.readouterr().out
     row, unscored = _rows(out, "| 1 |")
-    assert row[3] == "nan" and 0 <= float(row[4]) < 1
+    m = json.loads((folder / "sim_outdoor_driving_s1_dt4_rotation_eval" / "metrics.json").read_text())
+    assert row[3] == "nan" and float(row[4]) == pytest.approx(m["rotation"]["arre_rad"], abs=6e-5)
     # dt = 1: no window scored, the rotation metrics null in metrics.json: nan, not a crash
     assert unscored[2] == "0 / 4" and unscored[3] == unscored[4] == unscored[5] == "nan"
     mean = _rows(out, "| mean |")[0]

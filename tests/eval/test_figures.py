@@ -3,6 +3,8 @@ colour-wheel inset, the error map, trajectories, bad shapes."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import matplotlib
 
 matplotlib.use("Agg")
@@ -177,3 +179,51 @@ def test_warped_event_contrast_rises_at_the_true_flow():
     assert warped_event_contrast(events, flow, 0.0, (H, W)) > 1.25 * zero  # measured 1.40x
     assert warped_event_contrast(events, -flow, 0.0, (H, W)) < zero
     np.testing.assert_allclose(warped_event_image(events, flow, 0.0, (H, W)).sum(), t.size)
+
+
+def _result_of(flows, status, i0, i1, t0, t1, shape):
+    from cmax.result_file import SolveResult
+
+    k = len(status)
+    return SolveResult(np.asarray(t0, float), np.asarray(t1, float), np.asarray(flows, np.float32), np.ones(k),
+                       np.ones(k), np.ones(k), np.ones(k, np.int64), np.asarray(i1) - np.asarray(i0), tuple(status),
+                       shape, np.asarray(i0, np.int64), np.asarray(i1, np.int64))
+
+
+def test_contrast_gains_per_ok_window_and_pick_windows():
+    """`cmax solve --figure`'s sharpness summary: per ok window, the contrast of its own events at its flow
+    over that at zero flow, with each window's own reference time t0; flagged and empty windows left out."""
+    from cmax.driver import InMemorySource
+    from eval.figures_solve import contrast_gains, pick_windows, warped_event_contrast
+
+    rng = np.random.default_rng(5)
+    px, py = rng.uniform(8, W - 9, 8), rng.uniform(8, H - 9, 8)
+    t = np.sort(rng.uniform(0.0, 0.4, 800))
+    k = rng.integers(0, 8, t.size)
+    x, y = np.round(px[k] + 40.0 * (t % 0.1)), np.round(py[k] - 25.0 * (t % 0.1))  # the points restart each 0.1 s
+    events = from_arrays(x, y, t, np.ones(t.size), (H, W))
+    edges = np.searchsorted(t, [0.0, 0.1, 0.2, 0.3, 0.4])
+    true = np.stack([np.full((H, W), 40.0), np.full((H, W), -25.0)])
+    flows = [true, -true, true, true]
+    status = ["ok", "ok", "no_motion", "ok"]
+    res = _result_of(flows, status, edges[:-1], edges[1:], [0.0, 0.1, 0.2, 0.3], [0.1, 0.2, 0.3, 0.4], (H, W))
+    idx, ratios = contrast_gains(InMemorySource(events), res)
+    assert idx.tolist() == [0, 1, 3]  # the flagged window is not scored
+    for j, r in zip(idx, ratios, strict=True):
+        e = events.slice_time(0.1 * j, 0.1 * (j + 1))
+        ref = warped_event_contrast(e, flows[j], 0.1 * j, (H, W)) / warped_event_contrast(e, None, 0.1 * j, (H, W))
+        assert r == pytest.approx(ref, rel=1e-12)
+    # the true flow sharpens its window (measured x1.4), the reversed one blurs it; each window's own t0
+    # is its reference (at another reference time the true flow would move the points off the image)
+    assert ratios[0] > 1.25 and ratios[2] > 1.25 and ratios[1] < 1.0
+    # at most max_windows, spread over the ok windows; an empty window is skipped
+    assert contrast_gains(InMemorySource(events), res, max_windows=2)[0].tolist() == [0, 3]
+    empty = _result_of(flows, status, [0, 0, 0, 0], [0, 0, 0, 0], [0.0] * 4, [0.1] * 4, (H, W))
+    assert contrast_gains(InMemorySource(events), empty)[0].size == 0
+    with pytest.raises(ValueError, match="event_i0"):
+        contrast_gains(InMemorySource(events), dataclasses.replace(res, event_i0=None, event_i1=None))
+    # pick_windows: evenly spread ok windows; all windows where none is ok; none of an empty result
+    assert pick_windows(res, 2) == [0, 3] and pick_windows(res, 3) == [0, 1, 3] and pick_windows(res, 9) == [0, 1, 3]
+    flagged = _result_of(flows, ["no_motion"] * 4, edges[:-1], edges[1:], [0.0] * 4, [0.1] * 4, (H, W))
+    assert pick_windows(flagged, 2) == [0, 3]
+    assert pick_windows(_result_of(np.zeros((0, 2, H, W)), [], [], [], [], [], (H, W)), 3) == []

@@ -157,3 +157,22 @@ def test_a_resume_with_another_checkpoint_at_the_same_path_is_refused(setup, tmp
     torch.save(state, ckpt)
     with pytest.raises(ValueError, match=r"other windows or settings \(differences: attrs\.checkpoint_sha256\)"):
         predict(ckpt, paths["data"], 4, out, progress=False, resume=True)
+
+
+def test_kept_checkpoint_beats_zero_flow_on_a_held_out_sequence(tmp_path):
+    """The committed flow network (learned/checkpoints/flownet_quarter_sim.pt) learned motion: on a short
+    simulated sequence it never saw (half scale, seed 11, dt = 4, the whole sensor) its AEE is well below
+    zero flow's (measured 1.31 against 4.79 px)."""
+    from pathlib import Path
+
+    import learned
+    from scripts.demo import _zero_result
+
+    ckpt = Path(learned.__file__).resolve().parent / "checkpoints" / "flownet_quarter_sim.pt"
+    sim = simulate("indoor_flying", tmp_path / "sim", duration_s=0.4, seed=11, progress=False, camera_scale=0.5)
+    net = predict(ckpt, sim["data"], 4, tmp_path / "net.h5", region="full", progress=False)
+    zero = _zero_result(net, tmp_path / "zero.h5")
+    aee = {name: evaluate_flow(sim["data"], sim["gt"], pred, 4, out_dir=tmp_path / name, progress=False,
+                               section="all", figures=0)["sequence_metrics"]["aee"]
+           for name, pred in (("net", net), ("zero", zero))}
+    assert aee["net"] < 0.5 * aee["zero"]

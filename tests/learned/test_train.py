@@ -13,7 +13,7 @@ import torch
 
 import learned.train as train_mod
 from eval.simulator import simulate
-from learned.train import CheckpointError, TrainConfig, TrainingError, load_checkpoint, train
+from learned.train import CheckpointError, TrainConfig, TrainingError, build_model, load_checkpoint, train
 
 # 6362 events in the file: 10 samples of 600, 5 batches of 2 per epoch, so 6 steps cross an epoch boundary
 # (and the learning-rate decay, every epoch here); the resume at step 3 is mid-epoch.
@@ -65,6 +65,19 @@ def test_straight_run_logs_every_term(straight):
     ckpt = load_checkpoint(run / "checkpoint.pt")
     assert (ckpt["step"], ckpt["epoch"], ckpt["position"]) == (6, 1, 1)
     assert {"python", "numpy", "torch"} <= set(ckpt["rng"])
+
+
+def test_training_moves_every_weight_from_its_seeded_start(straight):
+    """Every parameter tensor of the trained network differs from the seed's initial one (a zero gradient,
+    a zero learning rate or a frozen layer would leave some unchanged). That the loss trains a network that
+    beats zero flow is checked on the kept checkpoint (tests/learned/test_predict.py): on runs this small
+    the paper's loss hardly moves (learned/train.py)."""
+    _, run = straight
+    init = build_model(CFG.architecture(), seed=CFG.seed).state_dict()
+    trained = load_checkpoint(run / "checkpoint.pt")["model"]
+    params = {name for name, _ in build_model(CFG.architecture(), seed=CFG.seed).named_parameters()}
+    assert params and params <= trained.keys()
+    assert [k for k in params if torch.equal(init[k], trained[k])] == []
 
 
 def test_resume_matches_an_uninterrupted_run(straight, sim_file, tmp_path):
