@@ -136,6 +136,7 @@ __all__ = [
     "evaluate_flow",
     "match_frame_windows",
     "sequence_name_from_path",
+    "sequence_name_mismatch",
 ]
 
 METRICS_FORMAT = "cmax-metrics"
@@ -162,6 +163,21 @@ def sequence_name_from_path(path: str | os.PathLike) -> str:
         if stem.endswith(tail) and len(stem) > len(tail):
             return stem[: -len(tail)]
     return stem
+
+
+def sequence_name_mismatch(paths: dict, pred_attrs: dict, option: str) -> str | None:
+    """The message for files of different sequences, or None: the sequence names
+    (:func:`sequence_name_from_path`) of ``paths`` ``{role: path}`` and of the prediction's ``source_file``
+    attribute (where it has one) must agree. ``option`` names the switch that turns the check off."""
+    names = {role: sequence_name_from_path(path) for role, path in paths.items()}
+    src = pred_attrs.get("source_file")
+    if isinstance(src, str) and src:
+        names["prediction's source_file"] = sequence_name_from_path(src)
+    if len(set(names.values())) <= 1:
+        return None
+    desc = ", ".join(f"{k} {v!r}" for k, v in names.items())
+    return (f"the files name different sequences: {desc}; pass matching files (or disable the name check, "
+            f"`{option}`, if the files were renamed)")
 
 
 def _clean(value):
@@ -293,16 +309,10 @@ class _Inputs:
         self.sensor_size = sizes["data"]
 
         if check_names:
-            names = {"data": sequence_name_from_path(self.data_path),
-                     "GT": sequence_name_from_path(self.gt_path)}
-            src = self.pred.attrs.get("source_file")
-            if isinstance(src, str) and src:
-                names["prediction's source_file"] = sequence_name_from_path(src)
-            if len(set(names.values())) > 1:
-                desc = ", ".join(f"{k} {v!r}" for k, v in names.items())
-                raise EvaluationError(f"the files name different sequences: {desc}; pass matching files "
-                                      "(or disable the name check, `cmax evaluate --no-name-check`, if the "
-                                      "files were renamed)")
+            problem = sequence_name_mismatch({"data": self.data_path, "GT": self.gt_path},
+                                             self.pred.attrs, "cmax evaluate --no-name-check")
+            if problem:
+                raise EvaluationError(problem)
         pred_camera = self.pred.attrs.get("camera")
         if isinstance(pred_camera, str) and pred_camera != camera:
             raise EvaluationError(f"{self.pred_path}: solved on the {pred_camera} camera, but the {camera} "

@@ -51,18 +51,25 @@ def _rotvec_to_matrix(rv: np.ndarray) -> np.ndarray:
 
 
 def trajectory_from_result(result_path: str | os.PathLike, gt_path: str | os.PathLike, scale: str = "metric",
-                           tol_s: float = 1e-6) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                           tol_s: float = 1e-6, check_names: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(gt_xyz (M, 3), est_xyz (M, 3), t_s (M,))``: GT and estimated camera positions (world frame, m) at
     the ends of the chained windows of a result file (see the module docstring).
 
     Raises:
         ValueError: unknown ``scale``; a result without ``angular_velocity_rad_per_s`` /
             ``linear_velocity`` (naming the file and key); a GT file without poses; no window inside
-            the GT poses' time range.
+            the GT poses' time range; with ``check_names``, a GT file named for another sequence than the
+            result's ``source_file`` (as ``cmax evaluate`` checks).
     """
+    from eval.evaluate import sequence_name_mismatch
+
     if scale not in _SCALES:
         raise ValueError(f"scale must be one of {_SCALES}, got {scale!r}")
     res = read_result(result_path, load_flow=False)
+    problem = sequence_name_mismatch({"GT": gt_path}, res.attrs, "cmax trajectory --no-name-check") \
+        if check_names else None
+    if problem:
+        raise ValueError(f"{result_path}: {problem}")
     for key in ("angular_velocity_rad_per_s", "linear_velocity"):
         if key not in res.extras:
             raise ValueError(f"{result_path}: {key}: missing key (a trajectory needs an egomotion result)")
@@ -171,7 +178,8 @@ def save_trajectory_comparison_figure(path: str | os.PathLike, gt_xyz, estimates
     return save_figure_png(fig, path)
 
 
-def result_trajectories(gt_path: str | os.PathLike, results: Mapping[str, str | os.PathLike | tuple]) -> dict:
+def result_trajectories(gt_path: str | os.PathLike, results: Mapping[str, str | os.PathLike | tuple],
+                        check_names: bool = True) -> dict:
     """``{label: (gt_xyz, est_xyz, ts)}``: :func:`trajectory_from_result` of each result file.
 
     ``results``: ``{label: result file}`` (metric scale) or ``{label: (result file, scale)}`` with scale
@@ -180,7 +188,7 @@ def result_trajectories(gt_path: str | os.PathLike, results: Mapping[str, str | 
     out = {}
     for label, spec in results.items():
         path, scale = (spec, "metric") if isinstance(spec, (str, os.PathLike)) else spec
-        out[label] = trajectory_from_result(path, gt_path, scale)
+        out[label] = trajectory_from_result(path, gt_path, scale, check_names=check_names)
     return out
 
 

@@ -1010,8 +1010,10 @@ def _add_trajectory(p: argparse.ArgumentParser) -> None:
                         "--model egodepth, cmax baseline), each as LABEL=FILE (or FILE: labelled by its name); "
                         "append :gt to rescale a monocular result's translations to the GT lengths "
                         "(LABEL=FILE:gt)")
-    p.add_argument("--out", required=True, metavar="FIG.png", help="figure to write")
+    p.add_argument("--out", required=True, metavar="FIG.png", help="figure to write (.png)")
     p.add_argument("--title", default=None, help="figure title")
+    p.add_argument("--no-name-check", action="store_true",
+                   help="do not require the GT file and each result's source file to name one sequence")
 
 
 def _run_trajectory(args) -> int:
@@ -1019,6 +1021,8 @@ def _run_trajectory(args) -> int:
     from eval.mvsec_gt import MvsecGTError
     from eval.trajectory import result_trajectories, save_trajectories_figure
 
+    if Path(args.out).suffix.lower() != ".png":
+        raise CliError(f"--out must name a .png file, got {args.out!r}")
     results = {}
     for spec in args.pred:
         label, sep, rest = spec.partition("=")
@@ -1035,7 +1039,7 @@ def _run_trajectory(args) -> int:
             raise CliError(f"--pred {spec!r}: {rest}: no such file")
         results[label] = (rest, scale)
     try:
-        trajectories = result_trajectories(args.gt, results)
+        trajectories = result_trajectories(args.gt, results, check_names=not args.no_name_check)
         out = save_trajectories_figure(args.out, trajectories, args.title)
         for label, (gt_xyz, est, _) in trajectories.items():
             drift = float(np.linalg.norm(est[-1] - gt_xyz[-1]))

@@ -24,14 +24,14 @@ def seq(tmp_path_factory):
 
 
 def _gt_result(seq, path, v_scale=1.0, flag=(), w_noise=0.0, keys=("angular_velocity_rad_per_s", "linear_velocity"),
-               flag_status="error: test"):
+               flag_status="error: test", attrs=None):
     with MvsecData(seq["data"], "left") as d:
         windows, size = d.frame_windows(1), d.sensor_size
     gt = MvsecGT(seq["gt"])
     pts, poses = gt.pose_ts, gt.poses()
     rng = np.random.default_rng(0)
     specs = {k: ((3,), np.float64) for k in keys}
-    with ResultWriter(path, len(windows), size, {"method": "test"}, specs) as w:
+    with ResultWriter(path, len(windows), size, {"method": "test", **(attrs or {})}, specs) as w:
         for k, (t0, t1, e0, e1) in enumerate(windows):
             rel = relative_pose(pose_at(pts, poses, t0), pose_at(pts, poses, t1))
             extras = {"angular_velocity_rad_per_s": Rotation.from_matrix(rel[:3, :3]).as_rotvec() / (t1 - t0)
@@ -97,3 +97,14 @@ def test_cli_trajectory(seq, tmp_path, capsys):
                      (["=" + str(exact)], "expected LABEL=RESULT.h5")):
         assert main(["trajectory", "--gt", str(seq["gt"]), "--pred", *bad, "--out", str(out)]) != 0
         assert why in capsys.readouterr().err
+    assert main(["trajectory", "--gt", str(seq["gt"]), "--pred", str(exact), "--out", str(tmp_path / "t.txt")]) == 2
+    assert "--out must name a .png file" in capsys.readouterr().err
+    # a result solved on another sequence than the GT's is refused, as cmax evaluate refuses it
+    other = _gt_result(seq, tmp_path / "other.h5", attrs={"source_file": "/x/outdoor_day2_data.hdf5"})
+    assert main(["trajectory", "--gt", str(seq["gt"]), "--pred", str(other), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "the files name different sequences" in err and "'outdoor_day2'" in err and "--no-name-check" in err
+    assert main(["trajectory", "--gt", str(seq["gt"]), "--pred", str(other), "--out", str(out),
+                 "--no-name-check"]) == 0
+    same = _gt_result(seq, tmp_path / "same.h5", attrs={"source_file": str(seq["data"])})
+    assert main(["trajectory", "--gt", str(seq["gt"]), "--pred", str(same), "--out", str(out)]) == 0
