@@ -24,6 +24,38 @@ from pathlib import Path
 
 os.environ.setdefault("NUMBA_THREADING_LAYER", "workqueue")
 
+
+def _can_write_under(path: str) -> bool:
+    """Whether a folder could be created or written at ``path`` (its nearest existing ancestor is
+    writable)."""
+    path = os.path.abspath(path)
+    while not os.path.exists(path):
+        parent = os.path.dirname(path)
+        if parent == path:
+            return False
+        path = parent
+    return os.path.isdir(path) and os.access(path, os.W_OK | os.X_OK)
+
+
+def _cache_fallback() -> str | None:
+    """A per-user temporary folder for numba's cache where it has nowhere else to write one (a read-only
+    install run by a user without a home folder: numba's ``cache=True`` kernels would fail to compile with
+    "no locator available"); None where the package's ``__pycache__`` or the user cache can be written."""
+    if os.environ.get("NUMBA_CACHE_DIR"):
+        return None
+    here = os.path.dirname(os.path.abspath(__file__))
+    xdg = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    if _can_write_under(os.path.join(here, "__pycache__")) or _can_write_under(os.path.join(xdg, "numba")):
+        return None
+    import tempfile
+
+    uid = os.getuid() if hasattr(os, "getuid") else "user"
+    return os.path.join(tempfile.gettempdir(), f"cmax-numba-cache-{uid}")
+
+
+if (_fallback := _cache_fallback()) is not None:
+    os.environ["NUMBA_CACHE_DIR"] = _fallback
+
 import numba  # noqa: E402
 
 if "NUMBA_THREADING_LAYER" in os.environ:

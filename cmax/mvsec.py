@@ -172,6 +172,14 @@ class MvsecData:
                 raise self._err("events", f"must have shape (N, 4) [x, y, t, p], got {ev.shape}")
             if ev.dtype.kind != "f":
                 raise self._err("events", f"must be floating point (float64), got {ev.dtype}")
+            if ev.dtype.itemsize < 8 and ev.shape[0] > 0:
+                # a narrower float can hold pixel coordinates but not microsecond times of a long clock
+                t_max = float(np.nanmax(np.abs([ev[0, 2], ev[-1, 2]])))
+                step = float(np.spacing(ev.dtype.type(t_max))) if np.isfinite(t_max) else 0.0
+                if step > 1e-6:
+                    raise self._err("events", f"times stored as {ev.dtype} cannot resolve microseconds: at "
+                                              f"t = {t_max:.6g} s its values are {step:.3g} s apart; store the "
+                                              "events as float64")
             self._num_events = int(ev.shape[0])
             size = None
             img = group.get("image_raw")

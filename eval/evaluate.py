@@ -239,7 +239,7 @@ def match_frame_windows(frame_ts, t0_s, t1_s, dt: int, tol_s: float = 1e-6) -> t
     problems = []
     for k in range(t0.shape[0]):
         dur_ms = 1e3 * (t1[k] - t0[k])
-        where = f"window {k} [{t0[k]!r}, {t1[k]!r}] ({dur_ms:.2f} ms)"
+        where = f"window {k} [{float(t0[k])!r}, {float(t1[k])!r}] ({dur_ms:.2f} ms)"
         if i0[k] < 0:
             problems.append(f"{where} starts at no grayscale frame time")
         elif i1[k] < 0:

@@ -377,7 +377,10 @@ def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Resu
                 row_e.results[seq] = (None if rotation_only else float(e["arpe_deg"]), float(e["arre_rad"]))
                 total = _windows_evaluated(data)
                 if "n_windows" in e and total is not None:
-                    row_e.coverage[seq] = (int(e["n_windows"]), total)
+                    # the ARPE of a cell may be over fewer windows than its ARRE (those with a translation)
+                    scored = int(e["arpe_n_windows"] if "arpe_n_windows" in e and not rotation_only
+                                 else e["n_windows"])
+                    row_e.coverage[seq] = (scored, total)
             if "depth" in data:
                 key = ("depth", method, seq)
                 if key in seen:

@@ -351,6 +351,7 @@ def _check_solve_args(args) -> None:
         raise CliError(f"--figure must name a .png file, got {args.figure!r}")
     if Path(args.out).resolve() == Path(args.events).resolve():
         raise CliError("--out must not be the input file")
+    _out_file(args.out)
     if args.method == "patch" and args.calib is not None:
         raise CliError("--calib applies to the egomotion methods (--method rotation|egomotion|stereo-egomotion)")
     if args.rigid_init is not None and args.method not in ("egomotion", "stereo-egomotion"):
@@ -419,6 +420,9 @@ def _open_input(args):
                 raise MvsecFormatError(f"{path}: davis/{camera}/{key}: missing key "
                                        "(needed for frame windows)")
         windows = data.frame_windows(dt, step=step)
+        if not windows:
+            raise CliError(f"{path}: its {data.image_ts.shape[0]} grayscale frames (davis/{camera}/image_raw_ts) "
+                           f"make no window of dt = {dt} frames (a window needs dt + 1 frames)")
         attrs = {"input_format": "mvsec", "camera": camera, "windowing": "frames", "dt_frames": dt,
                  "frame_step": step}
         return data, windows, attrs, None
@@ -485,6 +489,17 @@ def _run_solve(args) -> int:
     source, windows, input_attrs, note = _open_input(args)
     if note:
         print(f"cmax: note: {note}", file=sys.stderr)
+    if len(windows) == 0:
+        raise CliError(f"{args.events}: no window to solve (no events)")
+    h, w = source.sensor_size
+    if args.method == "patch" and int(args.patch_size) > max(h, w):
+        raise CliError(f"--patch-size {args.patch_size} is larger than the {h} x {w} sensor")
+    if int(args.min_window_events) > source.num_events:
+        print(f"cmax: note: --min-window-events {args.min_window_events} is more than the input's "
+              f"{source.num_events} events: every window is solved on all of them", file=sys.stderr)
+    if len(windows) > 100_000:
+        print(f"cmax: note: {len(windows)} windows (one part file each until the run ends); check the window "
+              "options' units (--window-ms is in milliseconds)", file=sys.stderr)
     if args.method == "patch":
         config = _with_settings(PatchFlowConfig(patch_size=int(args.patch_size)), args.settings)
         solver = partial(solve_patch_flow, config=config)
@@ -597,6 +612,7 @@ def _fmt(value, digits: int) -> str:
 def _run_evaluate(args) -> int:
     if args.figures < 0:
         raise CliError(f"--figures must be >= 0, got {args.figures}")
+    _out_folder(args.out)
     m = evaluate_flow(args.data, args.gt, args.pred, args.dt, args.protocol, args.out, method=args.method,
                       sequence=args.sequence, resume=args.resume, progress=not args.no_progress,
                       section="all" if args.all_windows else "auto", figures=args.figures,
@@ -612,7 +628,7 @@ def _run_evaluate(args) -> int:
     else:
         counts = m["flow_not_evaluated"]["status_counts"]
         print(f"{head}: no window could be scored ("
-              + ", ".join(f"{k}: {v}" for k, v in sorted(counts.items())) + ")")
+              + (", ".join(f"{k}: {v}" for k, v in sorted(counts.items())) or "the result has no windows") + ")")
         rc = 1
     if "egomotion" in m:
         e = m["egomotion"]
@@ -651,7 +667,16 @@ def _add_tables(p: argparse.ArgumentParser) -> None:
 
 
 def _run_tables(args) -> int:
+    _out_file(args.out, example="tables.md")
     res = load_results(args.dirs, allow_mixed_protocols=args.allow_mixed_protocols)
+    found = ({seq for row in res.flow for seq, _ in row.results} | {seq for row in res.egomotion for seq in row.results}
+             | {seq for row in res.depth for seq in row.results})
+    if not found:
+        print("cmax tables: note: no scored flow, egomotion or depth result in " + ", ".join(map(str, args.dirs))
+              + " (their metrics.json have no scored windows)", file=sys.stderr)
+    elif args.sequences and not set(args.sequences) & found:
+        print(f"cmax tables: note: no result is for {', '.join(args.sequences)}; the results are for "
+              f"{', '.join(sorted(found))}", file=sys.stderr)
     if args.sequences:
         text = results_tables(res, args.format, args.published, sequences=args.sequences)
     else:
@@ -668,6 +693,18 @@ def _run_tables(args) -> int:
 
 
 # -- simulate -------------------------------------------------------------------------------------------
+
+def _out_file(path, option: str = "--out", example: str = "result.h5") -> None:
+    """Refuse an output file argument that names an existing folder (before anything is written)."""
+    if path is not None and Path(path).is_dir():
+        raise CliError(f"{option} {path} is a folder; name the file to write (e.g. {Path(path) / example})")
+
+
+def _out_folder(path, option: str = "--out") -> None:
+    """Refuse an output folder argument that names an existing file."""
+    if path is not None and Path(path).exists() and not Path(path).is_dir():
+        raise CliError(f"{option} {path} is a file; name a folder to write into")
+
 
 def _refuse_existing(paths, overwrite: bool, command: str) -> None:
     """CliError naming the first of ``paths`` that exists, unless ``overwrite`` (``cmax solve``'s rule:
@@ -706,6 +743,7 @@ def _run_simulate(args) -> int:
         raise CliError(f"unknown scene {args.scene!r}; choose one of {scenes}")
     if args.out is None:
         raise CliError("--out DIR is required")
+    _out_folder(args.out)
     if not (math.isfinite(args.duration) and args.duration > 0):
         raise CliError(f"--duration must be a positive number of seconds, got {args.duration}")
     if args.seed < 0:
@@ -780,6 +818,8 @@ def _run_train(args) -> int:
 
     if args.steps is not None and args.steps < 1:
         raise CliError(f"--steps must be >= 1, got {args.steps}")
+    _out_folder(args.out)
+    _out_file(args.export, "--export", "flownet.pt")
     if args.export is not None and Path(args.export).resolve() == (Path(args.out) / CHECKPOINT_NAME).resolve():
         raise CliError(f"--export must not be the run's own checkpoint ({Path(args.out) / CHECKPOINT_NAME}): the "
                        "weights-only copy cannot be resumed")
@@ -889,9 +929,7 @@ def _run_predict(args) -> int:
         raise CliError("--model egodepth predicts for the left camera (the stereo reference)")
     if Path(args.out).resolve() in (Path(args.data).resolve(), Path(args.checkpoint).resolve()):
         raise CliError("--out must not be the --data file or the checkpoint")
-    if Path(args.out).is_dir():
-        raise CliError(f"--out {args.out} is a folder; name the result file to write (e.g. "
-                       f"{Path(args.out) / 'pred.h5'})")
+    _out_file(args.out, example="pred.h5")
     if not args.resume:
         _refuse_existing([args.out, parts_dir_for(args.out)], args.overwrite, "predict; --resume continues or keeps "
                          "a run of the same options")
@@ -947,6 +985,8 @@ def _run_baseline(args) -> int:
 
     if Path(args.out).resolve() == Path(args.like).resolve():
         raise CliError("--out must not be the --like file")
+    _out_file(args.out, example="baseline.h5")
+    _out_file(args.save_stats, "--save-stats", "stats.json")
     if args.save_stats is not None and args.train_gt is None:
         raise CliError("--save-stats needs --train-gt (the statistics are computed from the GT files)")
     _refuse_existing([args.out] + ([args.save_stats] if args.save_stats else []), args.overwrite, "baseline")
@@ -1023,6 +1063,7 @@ def _run_trajectory(args) -> int:
 
     if Path(args.out).suffix.lower() != ".png":
         raise CliError(f"--out must name a .png file, got {args.out!r}")
+    _out_file(args.out, example="trajectory.png")
     results = {}
     for spec in args.pred:
         label, sep, rest = spec.partition("=")

@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import tempfile
 import textwrap
 from pathlib import Path
 
@@ -86,3 +87,21 @@ def test_imported_modules():
         """)
     assert _imported_modules(src, "cmax") == {"loss_kernels", "patch_model", "_numba_setup", "events", "inner"}
     assert _imported_modules("from eval.simulator.camera import x\n", "eval.simulator") == {"camera"}
+
+
+def test_cache_folder_fallback_where_numba_could_write_none(tmp_path, monkeypatch):
+    """A read-only install run by a user without a writable home: numba's cache goes to a per-user
+    temporary folder instead of failing ("no locator available"); otherwise nothing is changed."""
+    from cmax import _numba_setup as setup
+
+    # _can_write_under: a path that could be created under a writable folder, not under a file
+    assert setup._can_write_under(str(tmp_path / "a" / "b"))
+    (tmp_path / "file").write_text("x")
+    assert not setup._can_write_under(str(tmp_path / "file" / "sub"))
+    monkeypatch.delenv("NUMBA_CACHE_DIR", raising=False)
+    assert setup._cache_fallback() is None  # this checkout's __pycache__ is writable
+    monkeypatch.setattr(setup, "_can_write_under", lambda path: False)
+    fallback = setup._cache_fallback()
+    assert fallback is not None and Path(fallback).parent == Path(tempfile.gettempdir())
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path))  # the user's own choice is kept
+    assert setup._cache_fallback() is None

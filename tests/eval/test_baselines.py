@@ -85,6 +85,11 @@ def test_cli(tmp_path, capsys):
     assert main(again + ["--overwrite"]) == 0
     capsys.readouterr()
     np.testing.assert_array_equal(read_result(out).extras["depth_m"], r.extras["depth_m"])
+    folder = tmp_path / "folder"
+    folder.mkdir()
+    assert main(again[:-1] + [str(folder), "--overwrite"]) == 2
+    assert f"--out {folder} is a folder" in capsys.readouterr().err
+    assert not any(folder.iterdir()) and not list(tmp_path.glob(".folder*"))
     rc = main(["baseline", "--like", str(like), "--train-gt", str(tmp_path / "none_gt.hdf5"), "--calib", str(calib),
                "--out", str(tmp_path / "b2.h5")])
     assert rc == 2 and "none_gt.hdf5" in capsys.readouterr().err

@@ -258,9 +258,23 @@ def _missing_key(tmp_path):
     return path
 
 
+def _float32_times(tmp_path):
+    path, _ = _mvsec(tmp_path, name="f32_data.hdf5")
+    with h5py.File(path, "a") as f:
+        ev = f["davis/left/events"][:]
+        del f["davis/left/events"]
+        f["davis/left/events"] = ev.astype(np.float32)  # times near 1.5e9 s: 128 s apart
+    return path
+
+
 @pytest.mark.parametrize(
     ("make", "extra", "message"),
     [
+        (lambda p: _mvsec(p, frames=3)[0], ["--dt", "4"], "its 3 grayscale frames (davis/left/image_raw_ts) make "
+                                                          "no window of dt = 4 frames"),
+        (_float32_times, [], "times stored as float32 cannot resolve microseconds: at t = 1.5e+09 s its values "
+                             "are 128 s apart"),
+        (lambda p: _npz(p), ["--patch-size", "1000"], "--patch-size 1000 is larger than the 48 x 64 sensor"),
         (lambda p: p / "events.txt", [], "EVENTS must be an MVSEC"),
         (lambda p: _npz(p), ["--window-ms", "0"], "--window-ms must be a positive number"),
         (lambda p: _npz(p), ["--window-ms", "-5"], "--window-ms must be a positive number"),
@@ -288,6 +302,19 @@ def test_bad_input_one_line_status_2(tmp_path, capsys, make, extra, message):
     assert len(lines) == 1 and lines[0].startswith("cmax: error: "), err
     assert message in lines[0]
     assert "Traceback" not in err and not (tmp_path / "out.h5").exists()
+
+
+def test_output_that_is_a_folder_is_refused_before_anything_is_written(tmp_path, capsys):
+    src = _npz(tmp_path)
+    folder = tmp_path / "out"
+    folder.mkdir()
+    for extra in ((), ("--overwrite",), ("--resume",)):
+        rc, _, err = _run(capsys, src, "--out", folder, *extra)
+        assert rc == 2 and f"--out {folder} is a folder; name the file to write" in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ev.npz", "out"] and not any(folder.iterdir())
+    # a very high --min-window-events is said to take every event
+    rc, _, err = _run(capsys, src, "--out", tmp_path / "r.h5", "--min-window-events", 10**8)
+    assert rc == 0 and "is more than the input's 3000 events: every window is solved on all of them" in err
 
 
 def test_smoke_real_davis346_sample(tmp_path, capsys):

@@ -97,7 +97,12 @@ def test_evaluate_bad_input(tmp_path, capsys):
     capsys.readouterr()
     bad = make_pred(tmp_path / "bad.h5", seq["data"], 1, lambda k, t0, t1: V, status=["nope"] * 16)
     rc, stdout, _ = cli(capsys, *args[:6], bad, *args[7:], "--dt", 1)
-    assert rc == 1 and "no window could be scored" in stdout
+    assert rc == 1 and "no window could be scored (pred_not_ok: 16)" in stdout
+    # --out names an existing file: said so, nothing written
+    (tmp_path / "taken").write_text("x")
+    rc, _, err = cli(capsys, *args[:-3], "--out", tmp_path / "taken", "--no-progress", "--dt", 1)
+    assert rc == 2 and f"--out {tmp_path / 'taken'} is a file; name a folder" in err
+    assert (tmp_path / "taken").read_text() == "x"
 
 
 def test_tables_bad_input(tmp_path, capsys):
@@ -108,6 +113,22 @@ def test_tables_bad_input(tmp_path, capsys):
     (tmp_path / "broken" / "metrics.json").write_text("{not json")
     rc, _, err = cli(capsys, "tables", tmp_path / "broken")
     assert rc == 2 and "cannot read" in err
+
+
+def test_tables_notes_when_nothing_matches(evaluated, tmp_path, capsys):
+    _, _, out, rc, _, _ = evaluated
+    assert rc == 0
+    rc, _, err = cli(capsys, "tables", out, "--sequences", "nosuchseq")
+    assert rc == 0 and "no result is for nosuchseq; the results are for indoor_flying1" in err
+    rc, _, err = cli(capsys, "tables", out, "--out", tmp_path)
+    assert rc == 2 and f"--out {tmp_path} is a folder" in err
+    # an evaluation that scored nothing: a note, not a blank table alone
+    seq = make_sequence(tmp_path / "n")
+    bad = make_pred(tmp_path / "bad.h5", seq["data"], 1, lambda k, t0, t1: V, status=["nope"] * 16)
+    assert cli(capsys, "evaluate", "--data", seq["data"], "--gt", seq["gt"], "--pred", bad, "--dt", 1, "--out",
+               tmp_path / "none", "--no-progress", "--figures", 0)[0] == 1
+    rc, _, err = cli(capsys, "tables", tmp_path / "none")
+    assert rc == 0 and "no scored flow, egomotion or depth result in" in err
 
 
 def test_simulate_wiring(tmp_path, capsys, monkeypatch):
@@ -138,7 +159,8 @@ def test_simulate_wiring(tmp_path, capsys, monkeypatch):
     for argv, msg in ((["simulate", "nowhere", "--out", tmp_path], "unknown scene"),
                       (["simulate", "rotation"], "--out DIR is required"),
                       (["simulate", "rotation", "--out", tmp_path, "--duration", 0], "--duration"),
-                      (["simulate", "rotation", "--out", tmp_path, "--seed", -1], "--seed")):
+                      (["simulate", "rotation", "--out", tmp_path, "--seed", -1], "--seed"),
+                      (["simulate", "rotation", "--out", tmp_path / "x_gt.hdf5"], "is a file; name a folder")):
         rc, _, err = cli(capsys, *argv)
         assert rc == 2 and msg in err, (argv, err)
 

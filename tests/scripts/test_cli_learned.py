@@ -77,7 +77,7 @@ def test_train_resume_predict(sim, tmp_path, capsys):
         assert rc == 2 and "--out must not be the --data file or the checkpoint" in err
     rc, _, err = cli(capsys, "predict", "--checkpoint", run / "checkpoint.pt", "--data", sim["data"], "--dt", 1,
                      "--out", tmp_path, "--overwrite", "--no-progress")
-    assert rc == 2 and "is a folder; name the result file" in err
+    assert rc == 2 and "is a folder; name the file to write" in err
     rc, _, err = cli(capsys, "predict", "--checkpoint", run / "checkpoint.pt", "--data", sim["data"], "--dt", 1,
                      "--out", pred, "--overwrite", "--no-progress")
     assert rc == 0, err
