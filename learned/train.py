@@ -67,6 +67,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import hashlib
 import json
 import math
 import os
@@ -128,6 +129,22 @@ _RESUMABLE_CHANGES = ("steps", "checkpoint_every", "num_workers", "device", "thr
 # again as absolute, or with a trailing slash, is the same file)
 PATH_FIELDS = ("calib", "teacher_files", "val_data", "val_gt", "init_checkpoint")
 VALIDATION_NAME = "validation.csv"
+
+
+def _paths(value) -> tuple[str, ...]:
+    """A config's list of paths as a tuple (one path given alone: a tuple of it)."""
+    if isinstance(value, (str, os.PathLike)):
+        return (str(value),)
+    if not isinstance(value, (list, tuple)) or not all(isinstance(t, (str, os.PathLike)) for t in value):
+        raise TypeError(f"not a list of paths: {value!r}")
+    return tuple(str(t) for t in value)
+
+
+def _number(value):
+    """``value`` if it is a number (not a bool), else TypeError."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise TypeError(f"not a number: {value!r}")
+    return value
 
 
 class TrainingError(RuntimeError):
@@ -197,10 +214,19 @@ class TrainConfig:
     extra: dict = field(default_factory=dict, repr=False)  # reserved: unused, keeps TOML round trips
 
     def __post_init__(self) -> None:
-        self.crop = tuple(int(c) for c in self.crop)  # TOML gives lists
+        def convert(name, make, expected):
+            value = getattr(self, name)
+            try:
+                setattr(self, name, make(value))
+            except (TypeError, ValueError):
+                raise ValueError(f"{type(self).__name__}.{name} = {value!r}: must be {expected}") from None
+
+        convert("crop", lambda v: tuple(int(c) for c in v), "(H, W), two integers")  # TOML gives lists
         if self.teacher_files is not None:
-            self.teacher_files = tuple(str(t) for t in self.teacher_files)
-        self.betas = tuple(float(b) for b in self.betas)
+            convert("teacher_files", _paths, "a list of paths")
+        convert("betas", lambda v: tuple(float(b) for b in v), "two numbers")
+        if self.max_flow_px_per_bin is not None:
+            convert("max_flow_px_per_bin", _number, "a number > 0 or omitted")
         self.validate()
 
     def validate(self) -> None:
@@ -338,7 +364,9 @@ def load_checkpoint(path: str | os.PathLike, expected_format: str = CHECKPOINT_F
     that is missing, unreadable or not such a checkpoint (a checkpoint of the other network says so)."""
     path = Path(path)
     if not path.is_file():
-        raise CheckpointError(f"{path}: no such checkpoint")
+        hint = (f" (a folder: its run's checkpoint is {path / CHECKPOINT_NAME})"
+                if path.is_dir() and (path / CHECKPOINT_NAME).is_file() else "")
+        raise CheckpointError(f"{path}: no such checkpoint{hint}")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as exc:  # noqa: BLE001 - any unpickling failure means: not a usable checkpoint
@@ -404,15 +432,55 @@ def resolve_paths(value):
     return str(Path(value).resolve())
 
 
-def _differences(old: dict, new: dict, defaults: dict | None = None) -> list[str]:
+def path_digest(value) -> str | None:
+    """sha256 of the content a path field names (a file's bytes; a folder's files, names and bytes; a list
+    of paths, each in turn), or None where a path is missing: a run's calibration folder or teacher files
+    moved elsewhere are the same input (kept in every checkpoint, compared on resume)."""
+    if value is None:
+        return None
+    digest = hashlib.sha256()
+    for item in (value if isinstance(value, (list, tuple)) else [value]):
+        root = Path(item)
+        if root.is_dir():
+            files = sorted(p for p in root.rglob("*") if p.is_file())
+        elif root.is_file():
+            files = [root]
+        else:
+            return None
+        for f in files:
+            digest.update(str(f.relative_to(root) if f != root else "").encode() + b"\0")
+            with open(f, "rb") as fh:
+                for block in iter(lambda fh=fh: fh.read(1 << 20), b""):
+                    digest.update(block)
+            digest.update(b"\0")
+    return digest.hexdigest()
+
+
+def _digests(config) -> dict:
+    """:func:`path_digest` of each path field of ``config`` that a resume compares."""
+    return {k: path_digest(getattr(config, k)) for k in PATH_FIELDS
+            if k not in _RESUMABLE_CHANGES and getattr(config, k, None) is not None}
+
+
+def _differences(old: dict, new: dict, defaults: dict | None = None, old_digests: dict | None = None) -> list[str]:
     """The settings that differ; a field missing from ``old`` (added after that run was started) counts
-    as its default from ``defaults``; path fields are compared as the files they name."""
+    as its default from ``defaults``; path fields are compared as the files they name: the same path, or,
+    where ``old_digests`` has the field, files of the same content (the run's files moved; at the same
+    path, changed content differs)."""
     defaults = defaults or {}
+    old_digests = old_digests or {}
     out = []
     for key in sorted(set(old) | set(new)):
         if key in _RESUMABLE_CHANGES:
             continue
         a, b = old.get(key, defaults.get(key, "<missing>")), new.get(key, "<missing>")
+        if key in PATH_FIELDS and old_digests.get(key) is not None and b not in (None, "<missing>"):
+            now = path_digest(b)
+            if now == old_digests[key]:
+                continue  # the same content, wherever it is now
+            if now is not None and resolve_paths(a) == resolve_paths(b):
+                out.append(f"{key}: {b!r} changed since the checkpoint was written")
+                continue
         if key in PATH_FIELDS and resolve_paths(a) == resolve_paths(b):
             continue
         if a != b:
@@ -598,7 +666,7 @@ def check_resume(run_dir: Path, resume: bool, arch: dict, config, checkpoint_for
     if ckpt["arch"] != arch:
         raise CheckpointError(f"{ckpt_path}: the checkpoint is of another architecture {ckpt['arch']}, the "
                               f"config gives {arch}; use the run's own config or another run folder")
-    diffs = _differences(ckpt["config"], config.to_dict(), type(config)().to_dict())
+    diffs = _differences(ckpt["config"], config.to_dict(), type(config)().to_dict(), ckpt.get("path_digests"))
     if diffs:
         raise CheckpointError(f"{ckpt_path}: the checkpoint was trained with another config ("
                               + "; ".join(diffs) + "); resume with the run's own config")
@@ -631,6 +699,7 @@ def run_training(config, run_dir: Path, ckpt: dict | None, model: torch.nn.Modul
         extra = dict(extra_state or {})
         if data_files is not None:
             extra["data_files"] = data_fingerprint(data_files)
+        extra["path_digests"] = _digests(config)
         return _run_training(config, run_dir, ckpt, model, dataset, collate_fn, step_terms, checkpoint_format, arch,
                              validate=validate, progress=progress, extra_state=extra)
     finally:

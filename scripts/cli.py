@@ -419,10 +419,7 @@ def _open_input(args):
             if not data.has(key):
                 raise MvsecFormatError(f"{path}: davis/{camera}/{key}: missing key "
                                        "(needed for frame windows)")
-        windows = data.frame_windows(dt, step=step)
-        if not windows:
-            raise CliError(f"{path}: its {data.image_ts.shape[0]} grayscale frames (davis/{camera}/image_raw_ts) "
-                           f"make no window of dt = {dt} frames (a window needs dt + 1 frames)")
+        windows = _frame_windows(data, path, camera, dt, step)
         attrs = {"input_format": "mvsec", "camera": camera, "windowing": "frames", "dt_frames": dt,
                  "frame_step": step}
         return data, windows, attrs, None
@@ -449,6 +446,15 @@ def _open_input(args):
         return InMemorySource(events), windows, {"input_format": "npz", **attrs}, note
     raise CliError(f"EVENTS must be an MVSEC *_data.hdf5 (.hdf5, .h5) or an .npz with t, x, y, p; "
                    f"got {str(path)!r}")
+
+
+def _frame_windows(data: MvsecData, path, camera: str, dt: int, step: int = 1) -> list:
+    """The frame windows of an open MVSEC file; none is an error naming the file's frame count."""
+    windows = data.frame_windows(dt, step=step)
+    if not windows:
+        raise CliError(f"{path}: its {data.image_ts.shape[0]} grayscale frames (davis/{camera}/image_raw_ts) "
+                       f"make no window of dt = {dt} frames (a window needs dt + 1 frames)")
+    return windows
 
 
 class _NeighbourRefiner:
@@ -834,11 +840,18 @@ def _run_train(args) -> int:
             config_cls, run, load = TrainConfig, train, load_checkpoint
         if args.resume and (Path(args.out) / CHECKPOINT_NAME).is_file():
             load(Path(args.out) / CHECKPOINT_NAME)  # the other network's run is named as such (use --model ...)
+            if args.init is not None:
+                raise CliError("--init starts a new run from a checkpoint's weights; a resumed run continues from "
+                               "its own checkpoint (drop --init, or start a new run folder)")
         saved = Path(args.out) / "config.json"
         if args.config is not None:
             config = config_cls.from_toml(args.config)
         elif args.resume and saved.is_file():
-            config = config_cls.from_dict(json.loads(saved.read_text(encoding="utf-8")))
+            try:
+                config = config_cls.from_dict(json.loads(saved.read_text(encoding="utf-8")))
+            except (ValueError, TypeError) as exc:
+                raise CliError(f"{saved}: cannot read the run's config ({exc}); pass it again with --config "
+                               "TOML") from exc
         else:
             config = config_cls()
         if args.steps is not None:
@@ -846,6 +859,9 @@ def _run_train(args) -> int:
         if args.calib is not None:
             config = dataclasses.replace(config, calib=str(args.calib))
         if args.val is not None:
+            for path in args.val:
+                if not Path(path).is_file():
+                    raise CliError(f"--val {path}: no such file")
             config = dataclasses.replace(config, val_data=str(args.val[0]), val_gt=str(args.val[1]))
         if args.threads is not None:
             config = dataclasses.replace(config, threads=int(args.threads))
@@ -875,6 +891,9 @@ def _run_train(args) -> int:
     except (CheckpointError, TrainingError, ValueError, RuntimeError) as exc:
         raise CliError(str(exc)) from exc
     loss = "n/a" if s["final_loss"] is None else f"{s['final_loss']:.5g}"
+    if args.resume and s["start_step"] >= config.steps:
+        print(f"cmax train: note: the run is at step {s['start_step']} already, not below its {config.steps} "
+              "steps: nothing to train (raise --steps to continue)", file=sys.stderr)
     print(f"cmax train: steps {s['start_step']} -> {s['steps']} in {s['seconds']:.1f} s, last loss {loss}")
     print(f"  checkpoint -> {s['checkpoint']}\n  metrics -> {s['metrics']}")
     if args.export is not None:
@@ -933,6 +952,11 @@ def _run_predict(args) -> int:
     if not args.resume:
         _refuse_existing([args.out, parts_dir_for(args.out)], args.overwrite, "predict; --resume continues or keeps "
                          "a run of the same options")
+    with MvsecData(args.data, args.camera) as data:  # the file's own errors are the predictors' too
+        _frame_windows(data, args.data, args.camera, args.dt)
+        if args.num_events is not None and args.num_events > data.num_events:
+            print(f"cmax: note: --num-events {args.num_events} is more than the file's {data.num_events} events: "
+                  "every window's input is all of them", file=sys.stderr)
     try:
         if args.model == "egodepth":
             from learned.predict_egodepth import predict_egodepth
@@ -1131,6 +1155,7 @@ def build_parser() -> argparse.ArgumentParser:
 _INTERRUPTED = {
     "solve": "finished windows are kept, run again with --resume to continue",
     "evaluate": "finished windows are kept, run again with --resume to continue",
+    "predict": "finished windows are kept, run again with --resume to continue",
     "train": "the run's checkpoint is kept (of the step under way at the first Ctrl-C; after a second one, the "
              "last of every checkpoint_every steps), run again with --resume to continue from it",
     "demo": "the simulated sequences finished so far are cached; a rerun redoes the results",

@@ -123,6 +123,13 @@ def test_cli_train_and_predict_egodepth(trained, tmp_path, capsys):
                  "--config", str(cfg), "--calib", str(seq["calib_dir"]), "--init", str(run / "checkpoint.pt"),
                  "--no-progress"]) == 0
     assert json.loads((tmp_path / "r4" / "config.json").read_text())["init_checkpoint"] == str(run / "checkpoint.pt")
+    capsys.readouterr()
+    # resumed, the run continues from its own checkpoint: --init again is refused, not recorded unused
+    before = (tmp_path / "r4" / "config.json").read_text()
+    assert main(["train", "--model", "egodepth", "--data", str(seq["data"]), "--out", str(tmp_path / "r4"),
+                 "--resume", "--steps", "2", "--init", str(slim), "--no-progress"]) == 2
+    assert "a resumed run continues from its own checkpoint" in capsys.readouterr().err
+    assert (tmp_path / "r4" / "config.json").read_text() == before
     assert main(["train", "--data", str(seq["data"]), "--out", str(tmp_path / "r5"), "--init", "x"]) == 2
     assert "--init applies to --model egodepth" in capsys.readouterr().err
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import shutil
 
 import pytest
 import torch
@@ -78,6 +79,18 @@ def test_resume_matches_an_uninterrupted_run(straight, seq, cfg, tmp_path):
     assert all(torch.equal(a["model"][k], b["model"][k]) for k in a["model"])
     with pytest.raises(CheckpointError, match=r"another config \(lambda_stereo: checkpoint 1.0, now 0.5"):
         train_egodepth(dataclasses.replace(cfg, lambda_stereo=0.5), seq["data"], tmp_path, resume=True,
+                       progress=False)
+    # the calibration folder moved: the same content, so the run resumes from the new place; another
+    # calibration is refused
+    moved = tmp_path.parent / f"{tmp_path.name}_calib_moved"
+    shutil.copytree(seq["calib_dir"], moved)
+    train_egodepth(dataclasses.replace(cfg, steps=5, calib=str(moved)), seq["data"], tmp_path, resume=True,
+                   progress=False)
+    assert load_checkpoint(tmp_path / "checkpoint.pt", CHECKPOINT_FORMAT)["step"] == 5
+    camchain = next(moved.glob("camchain-*.yaml"))
+    camchain.write_text(camchain.read_text() + "\n# edited\n")
+    with pytest.raises(CheckpointError, match="another config \\(calib: .* changed since the checkpoint"):
+        train_egodepth(dataclasses.replace(cfg, steps=6, calib=str(moved)), seq["data"], tmp_path, resume=True,
                        progress=False)
 
 

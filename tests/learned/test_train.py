@@ -179,6 +179,16 @@ def test_resume_refuses_other_data_and_exports_and_takes_paths_as_files(straight
                                   .to_dict()) == []
     assert train_mod._differences({"calib": "c"}, {"calib": "c/"}) == []
     assert train_mod._differences({"calib": "c"}, {"calib": "d"}) == ["calib: checkpoint 'c', now 'd'"]
+    # a folder moved since the run started is the same input where the checkpoint has its content digest
+    (tmp_path / "c").mkdir()
+    (tmp_path / "c" / "cam.yaml").write_text("fx: 1\n")
+    old = {"calib": train_mod.path_digest(tmp_path / "c")}
+    shutil.move(tmp_path / "c", tmp_path / "d")
+    assert train_mod._differences({"calib": "c"}, {"calib": "d"}, old_digests=old) == []
+    (tmp_path / "d" / "cam.yaml").write_text("fx: 2\n")
+    assert train_mod._differences({"calib": "c"}, {"calib": "d"}, old_digests=old) == ["calib: checkpoint 'c', now 'd'"]
+    assert train_mod.path_digest(tmp_path / "nowhere") is None
+    assert load_checkpoint(copy / "checkpoint.pt")["path_digests"] == {}  # CFG names no file
     # a weights-only export in the run folder cannot be resumed: said so, no traceback
     exported = train_mod.export_checkpoint(copy / "checkpoint.pt", tmp_path / "slim.pt")
     shutil.copyfile(exported, copy / "checkpoint.pt")

@@ -7,6 +7,7 @@ import csv
 import numpy as np
 import pytest
 
+from cmax.mvsec import MvsecData
 from cmax.result_file import read_result
 from eval.simulator import simulate
 from learned.train import load_checkpoint
@@ -60,6 +61,21 @@ def test_train_resume_predict(sim, tmp_path, capsys):
     assert "steps 2 -> 3" in out
     with open(run / "metrics.csv", newline="") as fh:
         assert [r[0] for r in csv.reader(fh)][1:] == ["1", "2", "3"]
+    # a resume to fewer steps than the run has made trains nothing and says so
+    rc, out, err = cli(capsys, "train", "--data", sim["data"], "--out", run, "--resume", "--steps", 2,
+                       "--no-progress")
+    assert rc == 0 and "the run is at step 3 already, not below its 2 steps: nothing to train" in err
+    assert load_checkpoint(run / "checkpoint.pt")["step"] == 3
+    # a folder given as the checkpoint: its run's checkpoint is named
+    rc, _, err = cli(capsys, "predict", "--checkpoint", run, "--data", sim["data"], "--dt", 1, "--out",
+                     tmp_path / "p0.h5", "--no-progress")
+    assert rc == 2 and f"its run's checkpoint is {run / 'checkpoint.pt'}" in err
+    # an unreadable config.json is named, not a traceback
+    saved = (run / "config.json").read_text()
+    (run / "config.json").write_text('{"crop": 5}')
+    rc, _, err = cli(capsys, "train", "--data", sim["data"], "--out", run, "--resume", "--no-progress")
+    assert rc == 2 and "config.json: cannot read the run's config (TrainConfig.crop = 5: must be (H, W)" in err
+    (run / "config.json").write_text(saved)
     pred = tmp_path / "pred.h5"
     rc, out, err = cli(capsys, "predict", "--checkpoint", run / "checkpoint.pt", "--data", sim["data"], "--dt", 1,
                        "--out", pred, "--no-progress")
@@ -101,7 +117,7 @@ def test_interrupt_messages_say_what_each_command_keeps(sim, tmp_path, capsys, m
     assert rc == 130 and "the run's checkpoint is kept" in err and "--resume" in err
     rc, _, err = cli(capsys, "predict", "--checkpoint", tmp_path / "c.pt", "--data", sim["data"], "--dt", 1,
                      "--out", tmp_path / "p.h5", "--no-progress")
-    assert rc == 130 and "nothing was written" in err and "--resume" not in err
+    assert rc == 130 and "finished windows are kept, run again with --resume" in err
 
 
 def test_bad_input(sim, tmp_path, capsys):
@@ -121,6 +137,21 @@ def test_bad_input(sim, tmp_path, capsys):
                      "--teacher", tmp_path / "teacher.h5", "--no-progress")
     assert rc == 2 and "teacher_weight" in err and "would not be used" in err
     assert not (tmp_path / "r4" / "checkpoint.pt").exists()
+    # the validation files and the --export path are checked before training
+    rc, _, err = cli(capsys, "train", "--data", sim["data"], "--out", tmp_path / "r5", "--config", cfg,
+                     "--val", sim["data"], tmp_path / "missing_gt.hdf5", "--no-progress")
+    assert rc == 2 and "missing_gt.hdf5: no such file" in err and not (tmp_path / "r5").exists()
+    rc, _, err = cli(capsys, "train", "--data", sim["data"], "--out", tmp_path / "r6", "--config", cfg,
+                     "--export", tmp_path, "--no-progress")
+    assert rc == 2 and f"--export {tmp_path} is a folder" in err and not (tmp_path / "r6").exists()
+    # a file too short for one window of dt = 4 frames: said so, as cmax solve says it
+    short = simulate("indoor_flying", tmp_path / "short", duration_s=0.1, seed=1, progress=False, camera_scale=0.25)
+    with MvsecData(short["data"]) as d:
+        frames = d.image_ts.shape[0]
+    assert frames <= 4
+    rc, _, err = cli(capsys, "predict", "--checkpoint", tmp_path / "none.pt", "--data", short["data"], "--dt", 4,
+                     "--out", tmp_path / "p.h5", "--no-progress")
+    assert rc == 2 and f"its {frames} grayscale frames" in err and "make no window of dt = 4" in err
     junk = tmp_path / "c.pt"
     junk.write_text("x")
     rc, _, err = cli(capsys, "predict", "--checkpoint", junk, "--data", sim["data"], "--dt", 4, "--out",
