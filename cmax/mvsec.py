@@ -383,11 +383,27 @@ class MvsecData:
                               f"index {int(inds[bad])} is not the last event before the frame time "
                               f"{float(ts[bad])!r} (expected searchsorted(t, ts) - 1); finding the windows' events "
                               "from the event times instead", stacklevel=2)
+                self._check_sorted_sample()  # searching the times needs them sorted
                 needed = sorted({j for i in frames for j in (i, i + dt)})
                 inds = inds.copy()
                 for j in needed:
                     inds[j] = self.search_time(ts[j]) - 1
         return [(float(ts[i]), float(ts[i + dt]), int(inds[i]) + 1, int(inds[i + dt]) + 1) for i in frames]
+
+    def _check_sorted_sample(self, count: int = 65) -> None:
+        """Raise :class:`MvsecFormatError` where the times at ``count`` evenly spaced events decrease (a file
+        not sorted by time, whose windows a time search cannot find)."""
+        n = self.num_events
+        if n < 2:
+            return
+        idx = np.unique(np.linspace(0, n - 1, min(count, n)).round().astype(np.int64))
+        t = np.array([self._time_at(int(i)) for i in idx])
+        drop = np.flatnonzero(np.diff(t) < 0)
+        if drop.size:
+            i, j = int(idx[drop[0]]), int(idx[drop[0] + 1])
+            raise self._err("events", f"not sorted by time: t[{i}] = {float(t[drop[0]])!r} > t[{j}] = "
+                                      f"{float(t[drop[0] + 1])!r} "
+                                      f"({drop.size} of {idx.size - 1} sampled steps go back in time)")
 
     def _check_inds(self, ts: np.ndarray, inds: np.ndarray, frames) -> int | None:
         """The first of ``frames`` whose stored index disagrees with the event times, or None."""

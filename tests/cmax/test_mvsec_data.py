@@ -212,6 +212,15 @@ def test_bad_content_is_named(tmp_path):
     assert [(e0, e1) for _, _, e0, e1 in windows] == [
         (np.count_nonzero(t < ts[i]), np.count_nonzero(t < ts[i + 1])) for i in range(len(ts) - 1)
     ]
+    # events not sorted by time cannot be searched: named, not windows of the wrong events
+    def shuffle(f):
+        rows = f["davis/left/events"][:]
+        f["davis/left/events"][...] = rows[np.random.default_rng(0).permutation(len(rows))]
+
+    _edit(path, shuffle)
+    with pytest.warns(UserWarning, match="is not the last event before"), \
+            pytest.raises(MvsecFormatError, match=r"davis/left/events: not sorted by time: t\[\d+\] = "):
+        MvsecData(path).frame_windows(1)
     # a missing time key is named when it is needed
     _edit(path, lambda f: f.__delitem__("davis/left/image_raw_ts"))
     with pytest.raises(MvsecFormatError, match="davis/left/image_raw_ts: missing key"):
