@@ -314,7 +314,13 @@ class TrainConfig:
         names = {f.name for f in dataclasses.fields(cls)} - {"extra"}
         unknown = sorted(set(values) - names)
         if unknown:
-            raise ValueError(f"unknown TrainConfig field(s) {unknown}; known: {sorted(names)}")
+            hint = ""
+            if cls is TrainConfig:
+                from .train_egodepth import EgoDepthConfig
+
+                if set(unknown) <= {f.name for f in dataclasses.fields(EgoDepthConfig)}:
+                    hint = " (settings of the egomotion + depth network: cmax train --model egodepth)"
+            raise ValueError(f"unknown {cls.__name__} field(s) {unknown}{hint}; known: {sorted(names)}")
         return cls(**values)
 
     @classmethod

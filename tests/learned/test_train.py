@@ -235,8 +235,20 @@ def test_config_from_toml(tmp_path):
     assert (c.num_events, c.crop, c.width, c.lr, c.num_bins) == (600, (32, 64), "half", 2e-4, 9)
     assert TrainConfig.from_dict(c.to_dict()) == c
     path.write_text("num_events = 600\nbatch_sise = 4\n")
-    with pytest.raises(ValueError, match=r"unknown TrainConfig field\(s\) \['batch_sise'\]"):
+    with pytest.raises(ValueError, match=r"unknown TrainConfig field\(s\) \['batch_sise'\]; known"):
         TrainConfig.from_toml(path)
+    path.write_text("lambda_outside = 1.0\n")  # the other network's setting: named as such
+    with pytest.raises(ValueError, match=r"\['lambda_outside'\] \(settings of the egomotion \+ depth network: "
+                                         r"cmax train --model egodepth\)"):
+        TrainConfig.from_toml(path)
+    for bad, why in (("crop = 5", "TrainConfig.crop = 5: must be \\(H, W\\), two integers"),
+                     ('betas = 0.9', "TrainConfig.betas = 0.9: must be two numbers"),
+                     ('teacher_files = 5', "TrainConfig.teacher_files = 5: must be a list of paths"),
+                     ('max_flow_px_per_bin = "x"', "TrainConfig.max_flow_px_per_bin = 'x': must be a number")):
+        path.write_text(bad + "\n")
+        with pytest.raises(ValueError, match=why):
+            TrainConfig.from_toml(path)
+    assert TrainConfig(teacher_files="one.h5").teacher_files == ("one.h5",)
     path.write_text("crop = [30, 64]\n")
     with pytest.raises(ValueError, match="multiples of 16"):
         TrainConfig.from_toml(path)
