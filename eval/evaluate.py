@@ -78,7 +78,9 @@ Optional depth and egomotion (used when the result file has these extra per-wind
 * ``angular_velocity_rad_per_s`` (K, 3) and optionally ``linear_velocity`` (K, 3) (any unit; only
   the direction is scored): the camera's velocity in its own frame at ``t0``, constant over the
   window, so the predicted relative pose is ``R = exp(hat(w) (t1 - t0))``, ``t = v (t1 - t0)``; compared
-  with ``inv(T_w_c(t0)) T_w_c(t1)`` of the GT poses (interpolated, :func:`eval.metrics.pose_at`):
+  with ``inv(T_w_c(t0)) T_w_c(t1)`` of the GT poses (``davis/left/pose``, MVSEC's loop-closed trajectory,
+  not the LOAM ``odometry``: over one window the two agree up to the odometry's local drift; interpolated,
+  :func:`eval.metrics.pose_at`):
   ARRE (rotation-angle norm) and, with ``linear_velocity``, ARPE. The ARPE is over the windows where both
   the predicted and the GT translation are nonzero (``arpe_n_windows`` where that is fewer than
   ``n_windows``); the ARRE is over every window. Without ``linear_velocity``, or with none of its

@@ -108,6 +108,9 @@ def flow_eval_mask(gt_px, event_count_image, protocol: FlowProtocol, outdoor: bo
             valid = finite & (np.hypot(gt[0], gt[1]) > 0)
         else:
             valid = finite & (gt[0] != 0) & (gt[1] != 0)
+    if protocol.event_mask == "uint8" and protocol.crop is not None:
+        # EV-FlowNet's count image is its network input, the crop: its peak is the crop's, not the frame's
+        count = np.where(protocol.region_mask((h, w), False), count, 0)
     mask = protocol.region_mask((h, w), outdoor) & valid & event_mask_image(count, protocol.event_mask)
     if protocol.use_gt_valid_mask and gt_valid is not None:
         gv = np.asarray(gt_valid, dtype=bool)

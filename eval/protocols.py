@@ -3,7 +3,8 @@
 Every variant found in public evaluation code (MVSEC.md section 4) is an explicit option of
 :class:`FlowProtocol`; two presets are named:
 
-``evflownet`` (EV-FlowNet's evaluation script, exactly):
+``evflownet`` (EV-FlowNet's evaluation script, but for its uint8-scaled event mask, which is the option
+``event_mask="uint8"``, MVSEC.md section 4):
     valid GT = finite and ``norm(gt) > 0``; event mask = at least one event in the window;
     central 256 x 256 crop at offsets x 45, y 2 (frame rows 2..257, columns 45..300); outdoor
     sequences drop rows >= 190 *of the crop* (frame rows >= 192); "% outlier" =
@@ -15,7 +16,8 @@ Every variant found in public evaluation code (MVSEC.md section 4) is an explici
 
 Options beyond the presets: ``valid_gt="both_nonzero"`` (both components non-zero);
 ``event_mask="uint8"`` (EV-FlowNet's uint8-scaled count image: a pixel counts only if
-``uint8(count * 255 / max(count)) > 0``, i.e. ``count >= max / 255``); ``event_mask="none"``;
+``uint8(count * 255 / max(count)) > 0``, i.e. ``count >= max / 255``, the max over the crop where there is
+one, the script's network input); ``event_mask="none"``;
 ``outlier="ee_gt_3_and_rel"`` (``EE > 3 px and EE > 5 % of |gt|``); ``use_gt_valid_mask`` (also
 require the propagation's ``valid_mask``).
 

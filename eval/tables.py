@@ -101,6 +101,7 @@ class DepthRow:
     method: str
     results: dict = field(default_factory=dict)
     published: bool = False
+    skipped: dict = field(default_factory=dict)  # {sequence: {threshold: frames left out (non-finite prediction)}}
 
 
 _FLOW_PUB = {
@@ -230,12 +231,14 @@ def flow_table(rows: Iterable[FlowRow], fmt: str = "markdown", include_published
                     partial.append(f"{r.method}, {seq}, dt = {dt}: {n} / {total}")
             body.append(cells)
         blocks.append((f"dt = {dt} frame" + ("s" if dt != 1 else ""), body))
-    caption = ("AEE in pixels; % outlier per the protocol (standard: share of pixels with EE > 3 px; "
-               "evflownet: 1 - share with EE < 3 px).")
+    caption = ("AEE in pixels; % outlier per the protocol (standard: the full frame, minus the car hood "
+               "outdoors, share of pixels with EE > 3 px; evflownet: EV-FlowNet's central 256 x 256 crop, "
+               "1 - share with EE < 3 px).")
     if protocols:
         caption += " Protocol: " + ", ".join(protocols) + "."
     if include_published:
-        caption += " Published rows: numbers as reported in the papers (Zhu et al. 2019)."
+        caption += (" Published rows: numbers as reported in the papers (Zhu et al. 2019), under their own "
+                    "evaluation (EV-FlowNet's: the central 256 x 256 crop), not necessarily this table's protocol.")
     caption += _coverage_note(partial)
     return _render([(s, 2) for s in sequences], ["AEE", "% Outlier"] * len(sequences), blocks, fmt, caption)
 
@@ -270,16 +273,22 @@ def depth_table(rows: Iterable[DepthRow], fmt: str = "markdown", include_publish
                 thresholds: Sequence[int] = DEPTH_THRESHOLDS) -> str:
     """Mean depth error (m) at each threshold per sequence, a row per method."""
     rows = list(rows) + (list(PUBLISHED_DEPTH) if include_published else [])
-    body = []
+    body, partial = [], []
     for r in rows:
         cells = [_label(r.method, r.published)]
         for seq in sequences:
             by_thr = r.results.get(seq, {})
             cells += [_cell(by_thr.get(c), 2) for c in thresholds]
+            left_out = {c: n for c, n in r.skipped.get(seq, {}).items() if n and c in thresholds}
+            if left_out:
+                partial.append(f"{r.method}, {seq}: " + ", ".join(f"{n} at {c} m" for c, n in sorted(left_out.items())))
         body.append(cells)
+    caption = "Average depth error in metres over pixels with events and GT below the threshold."
+    if partial:
+        caption += (" Frames left out of a cell because the prediction is not finite (e.g. an infinite depth) on "
+                    "a pixel it scores: " + "; ".join(partial) + ".")
     return _render([(s, len(thresholds)) for s in sequences], [f"{c} m" for c in thresholds] * len(sequences),
-                   [(None, body)], fmt,
-                   "Average depth error in metres over pixels with events and GT below the threshold.")
+                   [(None, body)], fmt, caption)
 
 
 # ---------------------------------------------------------------------------------- loading
@@ -388,6 +397,9 @@ def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Resu
                 seen[key] = path
                 row_d = depth.setdefault(method, DepthRow(method))
                 row_d.results[seq] = {int(float(c)): float(v) for c, v in data["depth"].items()}
+                skipped = (data.get("depth_details") or {}).get("skipped") or {}
+                row_d.skipped[seq] = {int(k[len("nonfinite_prediction_"):-1]): int(n) for k, n in skipped.items()
+                                      if k.startswith("nonfinite_prediction_") and k.endswith("m")}
         except TableError:
             raise
         except (AttributeError, KeyError, TypeError, ValueError) as exc:  # a field of the wrong kind

@@ -167,6 +167,13 @@ def test_event_mask_variants_including_uint8_quirk():
     r = flow_error(pred, gt, counts, get_protocol("standard", event_mask="none"), outdoor=False)
     assert r["n_pixels"] == 4 and r["aee"] == pytest.approx(15 / 4)
     assert not event_mask_image(np.zeros((2, 2)), "uint8").any()
+    # with a crop, the peak is the crop's (EV-FlowNet's count image is its cropped input): a hot pixel
+    # outside the crop (row 0 is above the evflownet crop's rows 2..257) does not empty the mask
+    counts[0, 10] = 10**6
+    evf = get_protocol("evflownet", event_mask="uint8")
+    r = flow_error(pred, gt, counts, evf, outdoor=False)
+    assert r["n_pixels"] == 2 and r["aee"] == pytest.approx(2.5)
+    assert flow_error(pred, gt, counts, get_protocol("standard", event_mask="uint8"), outdoor=False)["n_pixels"] == 0
     with pytest.raises(MetricsError, match="non-negative"):
         event_mask_image(-np.ones((2, 2)), "any")
 

@@ -108,6 +108,14 @@ def test_load_results_and_tables_from_dirs(tmp_path):
     text = results_tables(res, "markdown", sequences=["indoor_flying1"])
     assert "| dt = 1 frame | net | 0.90 | 1.0 |" in text
     assert "| net | 9.00 | 0.01000 |" in text and "| net | 2.00 | 3.00 | 4.00 |" in text
+    assert "Frames left out" not in text
+    # depth frames left out for a non-finite prediction are said in the caption
+    write(tmp_path / "c", **flow_entry("indoor_flying2", 1, 0.9, 1.0, method="inf"), depth={"10": 2.0, "20": 3.0,
+          "30": 4.0}, depth_details={"skipped": {"nonfinite_prediction_10m": 0, "nonfinite_prediction_30m": 3,
+                                                 "no_gt_depth_or_events": 5}})
+    text = results_tables(load_results([tmp_path / "c"]), "markdown", sequences=["indoor_flying2"])
+    assert "the prediction is not finite (e.g. an infinite depth) on a pixel it scores: inf, indoor_flying2: 3 at " \
+           "30 m." in text
     assert "outdoor_day1" not in text
 
 
