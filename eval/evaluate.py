@@ -393,6 +393,31 @@ class _Inputs:
 
 # ------------------------------------------------------------------------------------------ flow
 
+def _replace_earlier(out_dir: Path, files: dict, dt: int, protocol: FlowProtocol, camera: str,
+                     overwrite: bool) -> None:
+    """Refuse (without ``overwrite``) to replace ``out_dir``'s ``metrics.json`` of an evaluation of other
+    inputs; where it is replaced, the figures it lists are removed with it (none is left to mislead: the new
+    evaluation draws its own)."""
+    prior = out_dir / "metrics.json"
+    try:
+        old = json.loads(prior.read_text()) if prior.is_file() else None
+    except (OSError, ValueError):
+        old = None  # unreadable: nothing to keep
+    if not isinstance(old, dict):
+        return
+    diffs = [k for k in ("data", "gt", "pred") if (old.get("files") or {}).get(k) != files[k]]
+    now_protocol = json.loads(json.dumps(_clean(protocol.to_dict())))  # as metrics.json holds it
+    diffs += [name for name, a, b in (("dt", old.get("dt"), dt), ("protocol", old.get("protocol"), now_protocol),
+                                      ("camera", old.get("camera"), camera)) if a != b]
+    if diffs and not overwrite:
+        raise EvaluationError(f"{prior} holds an evaluation of other inputs (its {', '.join(diffs)} differ); pass "
+                              "overwrite (`cmax evaluate --overwrite`) to replace it, or use another --out folder")
+    for rel in old.get("figures") or []:
+        path = (out_dir / str(rel)).resolve()
+        if path.is_file() and out_dir.resolve() in path.parents:
+            path.unlink()
+
+
 def _evaluate_window(inp: _Inputs, k: int, protocol: FlowProtocol, outdoor: bool, section) -> dict:
     t0, t1, frame, e0, e1 = inp.window(k)
     rec = {"k": int(k), "frame": int(frame), "t0_s": t0, "t1_s": t1, "status": "ok", "aee": None,
@@ -720,7 +745,7 @@ def _warn_outside_flow_region(attrs: dict, region: np.ndarray, protocol: str) ->
 def evaluate_flow(data_path, gt_path, pred_path, dt: int, protocol: str | FlowProtocol = "standard",
                   out_dir=None, method: str | None = None, sequence: str | None = None, resume: bool = False,
                   progress: bool = True, *, camera: str = "left", section: str = "auto", figures: int = 3,
-                  check_names: bool = True, time_tol_s: float = 1e-6) -> dict:
+                  check_names: bool = True, time_tol_s: float = 1e-6, overwrite: bool = False) -> dict:
     """Evaluate a result file's flow (and depth / egomotion when present) against MVSEC-layout GT.
 
     Args:
@@ -742,6 +767,9 @@ def evaluate_flow(data_path, gt_path, pred_path, dt: int, protocol: str | FlowPr
         figures: number of example windows drawn into ``out_dir/figures`` (0: none).
         check_names: reject files whose names give different sequences.
         time_tol_s: tolerance when matching window times to frame times [s].
+        overwrite: replace an earlier evaluation of other inputs (files, ``dt``, protocol or camera) in
+            ``out_dir``; without it (or ``resume``) that is refused, so that no evaluation is lost. An
+            earlier evaluation of the same inputs is replaced either way.
     Returns:
         The ``metrics.json`` content (see the module docstring) plus ``"path"`` (the file written).
     Raises:
@@ -791,6 +819,9 @@ def evaluate_flow(data_path, gt_path, pred_path, dt: int, protocol: str | FlowPr
                     "pred": _file_id(inp.pred_path), "dt": dt, "camera": camera,
                     "protocol": protocol.to_dict(), "sequence": sequence, "outdoor": outdoor,
                     "section": sec_info, "time_tol_s": time_tol_s}
+        if not resume:
+            _replace_earlier(out_dir, {k: str(getattr(inp, f"{k}_path").resolve()) for k in ("data", "gt", "pred")},
+                             dt, protocol, camera, overwrite)
         out_dir.mkdir(parents=True, exist_ok=True)
         parts = _Parts(out_dir, manifest, resume)
         try:

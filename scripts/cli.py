@@ -599,6 +599,8 @@ def _add_evaluate(p: argparse.ArgumentParser) -> None:
                         "evflownet: EV-FlowNet's script)")
     p.add_argument("--out", required=True, metavar="DIR", help="folder for metrics.json and figures/")
     p.add_argument("--resume", action="store_true", help="reuse the finished windows of an earlier run")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an earlier evaluation of other inputs in --out (refused without it)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--method", default=None, metavar="NAME",
                    help="row label in tables (default: the result's method attribute)")
@@ -619,10 +621,12 @@ def _run_evaluate(args) -> int:
     if args.figures < 0:
         raise CliError(f"--figures must be >= 0, got {args.figures}")
     _out_folder(args.out)
+    if args.resume and args.overwrite:
+        raise CliError("--resume and --overwrite exclude each other")
     m = evaluate_flow(args.data, args.gt, args.pred, args.dt, args.protocol, args.out, method=args.method,
                       sequence=args.sequence, resume=args.resume, progress=not args.no_progress,
                       section="all" if args.all_windows else "auto", figures=args.figures,
-                      check_names=not args.no_name_check)
+                      check_names=not args.no_name_check, overwrite=args.overwrite)
     head = f"cmax evaluate: {m['method']} on {m['sequence']}, dt = {m['dt']}, protocol {m['protocol']['name']}"
     s = m.get("sequence_metrics")
     rc = 0
