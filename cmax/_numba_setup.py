@@ -49,8 +49,16 @@ def _cache_fallback() -> str | None:
         return None
     import tempfile
 
-    uid = os.getuid() if hasattr(os, "getuid") else "user"
-    return os.path.join(tempfile.gettempdir(), f"cmax-numba-cache-{uid}")
+    uid = os.getuid() if hasattr(os, "getuid") else None
+    path = os.path.join(tempfile.gettempdir(), f"cmax-numba-cache-{uid if uid is not None else 'user'}")
+    try:  # the user's own, private folder; one made by somebody else (numba loads pickles from it) is not used
+        os.makedirs(path, mode=0o700, exist_ok=True)
+        st = os.stat(path)
+    except OSError:
+        return None
+    if uid is not None and (st.st_uid != uid or st.st_mode & 0o077):
+        return None
+    return path
 
 
 if (_fallback := _cache_fallback()) is not None:

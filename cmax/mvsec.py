@@ -173,13 +173,19 @@ class MvsecData:
             if ev.dtype.kind != "f":
                 raise self._err("events", f"must be floating point (float64), got {ev.dtype}")
             if ev.dtype.itemsize < 8 and ev.shape[0] > 0:
-                # a narrower float can hold pixel coordinates but not microsecond times of a long clock
-                t_max = float(np.nanmax(np.abs([ev[0, 2], ev[-1, 2]])))
-                step = float(np.spacing(ev.dtype.type(t_max))) if np.isfinite(t_max) else 0.0
+                # a narrower float holds pixel coordinates, but not the times of a long clock (MVSEC's are
+                # seconds since 1970: float32 values 128 s apart there)
+                ends = np.abs(np.array([ev[0, 2], ev[-1, 2]], dtype=np.float64))
+                ends = ends[np.isfinite(ends)]
+                t_max = float(ends.max()) if ends.size else 0.0
+                step = float(np.spacing(ev.dtype.type(t_max)))
+                what = (f"times stored as {ev.dtype} are {step:.3g} s apart at t = {t_max:.6g} s; store the events "
+                        "as float64")
+                if step > 1e-3:
+                    raise self._err("events", f"{what} (the windows' event timing is lost)")
                 if step > 1e-6:
-                    raise self._err("events", f"times stored as {ev.dtype} cannot resolve microseconds: at "
-                                              f"t = {t_max:.6g} s its values are {step:.3g} s apart; store the "
-                                              "events as float64")
+                    warnings.warn(f"{self.path}: {_group_key(self.camera, 'events')}: {what} for microsecond "
+                                  "timing", stacklevel=2)
             self._num_events = int(ev.shape[0])
             size = None
             img = group.get("image_raw")

@@ -394,17 +394,17 @@ class _Inputs:
 # ------------------------------------------------------------------------------------------ flow
 
 def _replace_earlier(out_dir: Path, files: dict, dt: int, protocol: FlowProtocol, camera: str,
-                     overwrite: bool) -> None:
+                     overwrite: bool) -> list[str]:
     """Refuse (without ``overwrite``) to replace ``out_dir``'s ``metrics.json`` of an evaluation of other
-    inputs; where it is replaced, the figures it lists are removed with it (none is left to mislead: the new
-    evaluation draws its own)."""
+    inputs; returns the figures the earlier one lists (removed once the new one is written, where it did not
+    draw them again)."""
     prior = out_dir / "metrics.json"
     try:
         old = json.loads(prior.read_text()) if prior.is_file() else None
     except (OSError, ValueError):
         old = None  # unreadable: nothing to keep
     if not isinstance(old, dict):
-        return
+        return []
     diffs = [k for k in ("data", "gt", "pred") if (old.get("files") or {}).get(k) != files[k]]
     now_protocol = json.loads(json.dumps(_clean(protocol.to_dict())))  # as metrics.json holds it
     diffs += [name for name, a, b in (("dt", old.get("dt"), dt), ("protocol", old.get("protocol"), now_protocol),
@@ -412,9 +412,16 @@ def _replace_earlier(out_dir: Path, files: dict, dt: int, protocol: FlowProtocol
     if diffs and not overwrite:
         raise EvaluationError(f"{prior} holds an evaluation of other inputs (its {', '.join(diffs)} differ); pass "
                               "overwrite (`cmax evaluate --overwrite`) to replace it, or use another --out folder")
-    for rel in old.get("figures") or []:
-        path = (out_dir / str(rel)).resolve()
-        if path.is_file() and out_dir.resolve() in path.parents:
+    return [str(f) for f in old.get("figures") or []]
+
+
+def _drop_old_figures(out_dir: Path, old: list[str], new: list[str]) -> None:
+    """Remove the figures an evaluation replaced (listed by its ``metrics.json``, drawn in ``figures/``) that
+    the new one did not draw again: none is left to mislead."""
+    folder = (out_dir / "figures").resolve()
+    for rel in set(old) - set(new):
+        path = (out_dir / rel).resolve()
+        if path.parent == folder and path.suffix == ".png" and path.is_file():
             path.unlink()
 
 
@@ -819,9 +826,9 @@ def evaluate_flow(data_path, gt_path, pred_path, dt: int, protocol: str | FlowPr
                     "pred": _file_id(inp.pred_path), "dt": dt, "camera": camera,
                     "protocol": protocol.to_dict(), "sequence": sequence, "outdoor": outdoor,
                     "section": sec_info, "time_tol_s": time_tol_s}
-        if not resume:
-            _replace_earlier(out_dir, {k: str(getattr(inp, f"{k}_path").resolve()) for k in ("data", "gt", "pred")},
-                             dt, protocol, camera, overwrite)
+        old_figures = [] if resume else _replace_earlier(
+            out_dir, {k: str(getattr(inp, f"{k}_path").resolve()) for k in ("data", "gt", "pred")}, dt, protocol,
+            camera, overwrite)
         out_dir.mkdir(parents=True, exist_ok=True)
         parts = _Parts(out_dir, manifest, resume)
         try:
@@ -894,6 +901,7 @@ def evaluate_flow(data_path, gt_path, pred_path, dt: int, protocol: str | FlowPr
         metrics["windows"] = records
         path = out_dir / "metrics.json"
         _write_json_atomic(path, metrics)
+        _drop_old_figures(out_dir, old_figures, fig_paths)
         result = json.loads(path.read_text())
         result["path"] = str(path)
         return result

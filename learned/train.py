@@ -438,52 +438,57 @@ def resolve_paths(value):
     return str(Path(value).resolve())
 
 
-def path_digest(value) -> str | None:
-    """sha256 of the content a path field names (a file's bytes; a folder's files, names and bytes; a list
-    of paths, each in turn), or None where a path is missing: a run's calibration folder or teacher files
-    moved elsewhere are the same input (kept in every checkpoint, compared on resume)."""
-    if value is None:
-        return None
+def _sha256(path: Path) -> str:
     digest = hashlib.sha256()
-    for item in (value if isinstance(value, (list, tuple)) else [value]):
-        root = Path(item)
-        if root.is_dir():
-            files = sorted(p for p in root.rglob("*") if p.is_file())
-        elif root.is_file():
-            files = [root]
-        else:
-            return None
-        for f in files:
-            digest.update(str(f.relative_to(root) if f != root else "").encode() + b"\0")
-            with open(f, "rb") as fh:
-                for block in iter(lambda fh=fh: fh.read(1 << 20), b""):
-                    digest.update(block)
-            digest.update(b"\0")
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
     return digest.hexdigest()
 
 
-def _digests(config) -> dict:
-    """:func:`path_digest` of each path field of ``config`` that a resume compares."""
-    return {k: path_digest(getattr(config, k)) for k in PATH_FIELDS
+def path_fingerprint(key: str, value) -> list | None:
+    """What a resume compares of a path field where the path itself changed (the run's files moved), or
+    None where a file is missing: for ``calib``, the name and sha256 of its camchain YAML and of the
+    rectification maps beside it (small files, all that is read); for other fields (teacher files, the
+    validation files), each file's name and size, as :func:`data_fingerprint` does for the data."""
+    if value is None:
+        return None
+    if key == "calib":
+        from eval.calibration import find_camchain
+
+        try:
+            camchain = find_camchain(value)
+        except (ValueError, OSError):
+            return None
+        return [[f.name, _sha256(f)] for f in [camchain, *sorted(camchain.parent.glob("*_map.txt"))]]
+    files = list(value) if isinstance(value, (list, tuple)) else [value]
+    if not all(Path(f).is_file() for f in files):
+        return None
+    return [[Path(f).name, Path(f).stat().st_size] for f in files]
+
+
+def _fingerprints(config) -> dict:
+    """:func:`path_fingerprint` of each path field of ``config`` that a resume compares."""
+    return {k: path_fingerprint(k, getattr(config, k)) for k in PATH_FIELDS
             if k not in _RESUMABLE_CHANGES and getattr(config, k, None) is not None}
 
 
-def _differences(old: dict, new: dict, defaults: dict | None = None, old_digests: dict | None = None) -> list[str]:
+def _differences(old: dict, new: dict, defaults: dict | None = None, old_prints: dict | None = None) -> list[str]:
     """The settings that differ; a field missing from ``old`` (added after that run was started) counts
     as its default from ``defaults``; path fields are compared as the files they name: the same path, or,
-    where ``old_digests`` has the field, files of the same content (the run's files moved; at the same
-    path, changed content differs)."""
+    where ``old_prints`` (the checkpoint's :func:`path_fingerprint` s) has the field, files of the same
+    fingerprint (the run's files moved). A calibration changed at the same path differs."""
     defaults = defaults or {}
-    old_digests = old_digests or {}
+    old_prints = old_prints or {}
     out = []
     for key in sorted(set(old) | set(new)):
         if key in _RESUMABLE_CHANGES:
             continue
         a, b = old.get(key, defaults.get(key, "<missing>")), new.get(key, "<missing>")
-        if key in PATH_FIELDS and old_digests.get(key) is not None and b not in (None, "<missing>"):
-            now = path_digest(b)
-            if now == old_digests[key]:
-                continue  # the same content, wherever it is now
+        if key in PATH_FIELDS and old_prints.get(key) is not None and b not in (None, "<missing>"):
+            now = path_fingerprint(key, b)
+            if now == old_prints[key]:
+                continue  # the same files, wherever they are now
             if now is not None and resolve_paths(a) == resolve_paths(b):
                 out.append(f"{key}: {b!r} changed since the checkpoint was written")
                 continue
@@ -672,7 +677,7 @@ def check_resume(run_dir: Path, resume: bool, arch: dict, config, checkpoint_for
     if ckpt["arch"] != arch:
         raise CheckpointError(f"{ckpt_path}: the checkpoint is of another architecture {ckpt['arch']}, the "
                               f"config gives {arch}; use the run's own config or another run folder")
-    diffs = _differences(ckpt["config"], config.to_dict(), type(config)().to_dict(), ckpt.get("path_digests"))
+    diffs = _differences(ckpt["config"], config.to_dict(), type(config)().to_dict(), ckpt.get("path_fingerprints"))
     if diffs:
         raise CheckpointError(f"{ckpt_path}: the checkpoint was trained with another config ("
                               + "; ".join(diffs) + "); resume with the run's own config")
@@ -705,7 +710,7 @@ def run_training(config, run_dir: Path, ckpt: dict | None, model: torch.nn.Modul
         extra = dict(extra_state or {})
         if data_files is not None:
             extra["data_files"] = data_fingerprint(data_files)
-        extra["path_digests"] = _digests(config)
+        extra["path_fingerprints"] = _fingerprints(config)
         return _run_training(config, run_dir, ckpt, model, dataset, collate_fn, step_terms, checkpoint_format, arch,
                              validate=validate, progress=progress, extra_state=extra)
     finally:
@@ -896,7 +901,7 @@ def _validate(config: TrainConfig, run_dir: Path, ckpt_path: Path, step: int) ->
                        num_events=config.val_num_events, region=config.val_region, device=config.device,
                        progress=False)
         m = evaluate_flow(config.val_data, config.val_gt, pred, config.val_dt, "standard", folder / "eval",
-                          progress=False, section="all", figures=0)
+                          progress=False, section="all", figures=0, overwrite=True)  # the run's own folder
     finally:
         _set_rng_states(states)
     s = m.get("sequence_metrics") or {}

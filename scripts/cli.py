@@ -496,7 +496,8 @@ def _run_solve(args) -> int:
     if note:
         print(f"cmax: note: {note}", file=sys.stderr)
     if len(windows) == 0:
-        raise CliError(f"{args.events}: no window to solve (no events)")
+        raise CliError(f"{args.events}: no window to solve ({source.num_events} events"
+                       + (f", fewer than --window-events {args.window_events})" if args.window_events else ")"))
     h, w = source.sensor_size
     if args.method == "patch" and int(args.patch_size) > max(h, w):
         raise CliError(f"--patch-size {args.patch_size} is larger than the {h} x {w} sensor")
@@ -956,7 +957,8 @@ def _run_predict(args) -> int:
     if not args.resume:
         _refuse_existing([args.out, parts_dir_for(args.out)], args.overwrite, "predict; --resume continues or keeps "
                          "a run of the same options")
-    with MvsecData(args.data, args.camera) as data:  # the file's own errors are the predictors' too
+    with MvsecData(args.data, args.camera) as data, warnings.catch_warnings():  # the predictors warn themselves
+        warnings.simplefilter("ignore")
         _frame_windows(data, args.data, args.camera, args.dt)
         if args.num_events is not None and args.num_events > data.num_events:
             print(f"cmax: note: --num-events {args.num_events} is more than the file's {data.num_events} events: "

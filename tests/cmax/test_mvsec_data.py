@@ -238,6 +238,22 @@ def test_bad_content_is_named(tmp_path):
     data.close()
 
 
+def test_float32_times_warn_where_they_lose_microseconds(tmp_path):
+    """float32 event times: near t = 1000 s (the simulator's clock) they are 61 us apart, a warning; the
+    refusal for times whose steps exceed a millisecond (MVSEC's epoch clock) is in tests/scripts/test_cli.py."""
+    path, ev, ts, _, _ = _sequence(tmp_path, right=False)
+
+    def narrow(f):
+        rows = f["davis/left/events"][:]
+        del f["davis/left/events"]
+        rows[:, 2] += 1000.0 - rows[0, 2]  # the simulator's clock starts at 1000 s
+        f["davis/left/events"] = rows.astype(np.float32)
+
+    _edit(path, narrow)
+    with pytest.warns(UserWarning, match=r"times stored as float32 are 6.1e-05 s apart at t = 100\d"):
+        MvsecData(path).open().close()
+
+
 def test_writer_validates_and_is_atomic(tmp_path):
     ev = _events(100, 5)
     with pytest.raises(MvsecFormatError, match="not sorted"):

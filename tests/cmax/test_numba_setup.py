@@ -101,7 +101,11 @@ def test_cache_folder_fallback_where_numba_could_write_none(tmp_path, monkeypatc
     monkeypatch.delenv("NUMBA_CACHE_DIR", raising=False)
     assert setup._cache_fallback() is None  # this checkout's __pycache__ is writable
     monkeypatch.setattr(setup, "_can_write_under", lambda path: False)
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
     fallback = setup._cache_fallback()
-    assert fallback is not None and Path(fallback).parent == Path(tempfile.gettempdir())
+    assert fallback is not None and Path(fallback).parent == tmp_path
+    assert Path(fallback).stat().st_mode & 0o777 == 0o700  # private: numba loads pickles from it
+    Path(fallback).chmod(0o777)  # a folder others can write to is not used
+    assert setup._cache_fallback() is None
     monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path))  # the user's own choice is kept
     assert setup._cache_fallback() is None

@@ -179,16 +179,24 @@ def test_resume_refuses_other_data_and_exports_and_takes_paths_as_files(straight
                                   .to_dict()) == []
     assert train_mod._differences({"calib": "c"}, {"calib": "c/"}) == []
     assert train_mod._differences({"calib": "c"}, {"calib": "d"}) == ["calib: checkpoint 'c', now 'd'"]
-    # a folder moved since the run started is the same input where the checkpoint has its content digest
+    # a folder moved since the run started is the same input where the checkpoint has its fingerprint: the
+    # camchain's and the maps' content (not other files of the folder), the teacher files' names and sizes
     (tmp_path / "c").mkdir()
-    (tmp_path / "c" / "cam.yaml").write_text("fx: 1\n")
-    old = {"calib": train_mod.path_digest(tmp_path / "c")}
+    (tmp_path / "c" / "camchain-x.yaml").write_text("fx: 1\n")
+    (tmp_path / "c" / "x_left_x_map.txt").write_text("0 1\n")
+    old = {"calib": train_mod.path_fingerprint("calib", tmp_path / "c")}
+    assert old["calib"][1][0] == "x_left_x_map.txt"
     shutil.move(tmp_path / "c", tmp_path / "d")
-    assert train_mod._differences({"calib": "c"}, {"calib": "d"}, old_digests=old) == []
-    (tmp_path / "d" / "cam.yaml").write_text("fx: 2\n")
-    assert train_mod._differences({"calib": "c"}, {"calib": "d"}, old_digests=old) == ["calib: checkpoint 'c', now 'd'"]
-    assert train_mod.path_digest(tmp_path / "nowhere") is None
-    assert load_checkpoint(copy / "checkpoint.pt")["path_digests"] == {}  # CFG names no file
+    (tmp_path / "d" / "notes.txt").write_text("not read")
+    assert train_mod._differences({"calib": "c"}, {"calib": "d"}, old_prints=old) == []
+    for name in ("camchain-x.yaml", "x_left_x_map.txt"):
+        (tmp_path / "d" / name).write_text("edited\n")
+        assert train_mod._differences({"calib": "c"}, {"calib": "d"}, old_prints=old) == [
+            "calib: checkpoint 'c', now 'd'"]
+    assert train_mod.path_fingerprint("calib", tmp_path / "nowhere") is None
+    (tmp_path / "t.h5").write_bytes(b"12345")
+    assert train_mod.path_fingerprint("teacher_files", [tmp_path / "t.h5"]) == [["t.h5", 5]]
+    assert load_checkpoint(copy / "checkpoint.pt")["path_fingerprints"] == {}  # CFG names no file
     # a weights-only export in the run folder cannot be resumed: said so, no traceback
     exported = train_mod.export_checkpoint(copy / "checkpoint.pt", tmp_path / "slim.pt")
     shutil.copyfile(exported, copy / "checkpoint.pt")

@@ -272,8 +272,8 @@ def _float32_times(tmp_path):
     [
         (lambda p: _mvsec(p, frames=3)[0], ["--dt", "4"], "its 3 grayscale frames (davis/left/image_raw_ts) make "
                                                           "no window of dt = 4 frames"),
-        (_float32_times, [], "times stored as float32 cannot resolve microseconds: at t = 1.5e+09 s its values "
-                             "are 128 s apart"),
+        (_float32_times, [], "times stored as float32 are 128 s apart at t = 1.5e+09 s; store the events as "
+                             "float64 (the windows' event timing is lost)"),
         (lambda p: _npz(p), ["--patch-size", "1000"], "--patch-size 1000 is larger than the 48 x 64 sensor"),
         (lambda p: p / "events.txt", [], "EVENTS must be an MVSEC"),
         (lambda p: _npz(p), ["--window-ms", "0"], "--window-ms must be a positive number"),

@@ -86,18 +86,21 @@ def test_an_earlier_evaluation_of_other_inputs_is_kept_unless_overwrite(evaluate
     assert first["figures"] and all((out / f).is_file() for f in first["figures"])
     other = make_pred(tmp_path / "other.h5", seq["data"], 1, lambda k, t0, t1: V)
     args = ["evaluate", "--data", seq["data"], "--gt", seq["gt"], "--dt", 1, "--out", out, "--no-progress",
-            "--all-windows", "--figures", 0]
-    rc, _, err = cli(capsys, *args, "--pred", other)
+            "--all-windows"]
+    rc, _, err = cli(capsys, *args, "--pred", other, "--figures", 0)
     assert rc == 2 and "holds an evaluation of other inputs (its pred differ)" in err and "--overwrite" in err
     assert json.loads((out / "metrics.json").read_text()) == first
-    # the same inputs again: replaced without asking (nothing is lost)
-    rc, _, err = cli(capsys, *args, "--pred", pred, "--method", "ours", "--sequence", "indoor_flying1")
+    # the same inputs again: replaced without asking (nothing is lost), its figures drawn again
+    rc, _, err = cli(capsys, *args, "--pred", pred, "--method", "ours", "--sequence", "indoor_flying1",
+                     "--figures", 1)
     assert rc == 0, err
-    # --overwrite replaces it, and the earlier figures go with it
-    rc, stdout, err = cli(capsys, *args, "--pred", other, "--overwrite")
+    again = json.loads((out / "metrics.json").read_text())["figures"]
+    assert again == first["figures"] and all((out / f).is_file() for f in again)
+    # --overwrite replaces it, and the earlier figures go with it (once the new evaluation is written)
+    rc, stdout, err = cli(capsys, *args, "--pred", other, "--overwrite", "--figures", 0)
     assert rc == 0 and "AEE 0.000 px" in stdout, err
     assert json.loads((out / "metrics.json").read_text())["files"]["pred"] == str(other.resolve())
-    assert not any((out / f).exists() for f in first["figures"])
+    assert not any((out / f).exists() for f in first["figures"]) and (out / "metrics.json").is_file()
     rc, _, err = cli(capsys, *args, "--pred", other, "--overwrite", "--resume")
     assert rc == 2 and "exclude each other" in err
 
