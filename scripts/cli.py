@@ -1165,7 +1165,6 @@ _INTERRUPTED = {
     "train": "the run's checkpoint is kept (of the step under way at the first Ctrl-C; after a second one, the "
              "last of every checkpoint_every steps), run again with --resume to continue from it",
     "demo": "the simulated sequences finished so far are cached; a rerun redoes the results",
-    "simulate": "the sequence may be partly written: run again with --overwrite",
     None: "nothing was written (the output is written whole, at the end)",
 }
 

@@ -450,13 +450,38 @@ def _calibration(rig: StereoRig):
 
 
 def write_result(result: SimResult, out_dir, name: str) -> dict:
-    """Write ``NAME_data.hdf5``, ``NAME_gt.hdf5`` and ``NAME_calib/`` under ``out_dir``; returns the paths."""
+    """Write ``NAME_data.hdf5``, ``NAME_gt.hdf5`` and ``NAME_calib/`` under ``out_dir``; returns the paths.
+
+    The three are written into a temporary folder of ``out_dir`` and moved into place together at the end,
+    so an interrupted or failed write leaves the earlier files (or none) and no part of a new sequence."""
+    import shutil
+    import tempfile
+
+    final = Path(out_dir)
+    final.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{name}.", suffix=".tmp", dir=final))
+    try:
+        paths = _write_result_files(result, tmp, name)
+        moved = {}
+        for key in ("data", "gt", "calib_dir"):
+            target = final / paths[key].name
+            if target.is_dir() and not target.is_symlink():
+                shutil.rmtree(target)
+            os.replace(paths[key], target)
+            moved[key] = target
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    calib = moved["calib_dir"]
+    return {"data": moved["data"], "gt": moved["gt"], "calib_dir": calib,
+            "camchain": calib / paths["camchain"].name,
+            "rectification_maps": [calib / m.name for m in paths["rectification_maps"]]}
+
+
+def _write_result_files(result: SimResult, out: Path, name: str) -> dict:
     from cmax.mvsec import write_mvsec_data
     from eval.calibration import write_camchain, write_rectification_maps
     from eval.mvsec_gt import write_mvsec_gt
 
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     cams = {}
     for side in ("left", "right"):
         cams[side] = {"events": result.events[side], "image_raw_ts": result.frame_ts}

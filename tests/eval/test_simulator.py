@@ -224,7 +224,7 @@ def _h5_contents(path):
     return out
 
 
-def test_write_and_read_back(tmp_path):
+def test_write_and_read_back(tmp_path, monkeypatch):
     from cmax.mvsec import MvsecData
     from eval.calibration import raw_to_rectified, read_camchain, read_rectification_maps
     from eval.mvsec_gt import MvsecGT
@@ -276,6 +276,27 @@ def test_write_and_read_back(tmp_path):
             assert np.array_equal(a[k], b[k], equal_nan=a[k].dtype.kind == "f"), k
         assert paths[key].read_bytes() == paths2[key].read_bytes()   # byte-identical files
     assert paths["camchain"].read_text() == paths2["camchain"].read_text()
+    # a write that fails part way leaves the earlier sequence whole and no part of the new one
+    import eval.mvsec_gt
+    from eval.simulator.simulate import write_result
+
+    before = {p.name: p.read_bytes() for p in (paths["data"], paths["gt"], paths["camchain"])}
+
+    def failing(*args, **kwargs):
+        raise OSError("disk full (test)")
+
+    monkeypatch.setattr(eval.mvsec_gt, "write_mvsec_gt", failing)
+    with pytest.raises(OSError, match="disk full"):
+        write_result(mem, tmp_path / "a", "drv")
+    assert {p.name: p.read_bytes() for p in (paths["data"], paths["gt"], paths["camchain"])} == before
+    assert sorted(p.name for p in (tmp_path / "a").iterdir()) == ["drv_calib", "drv_data.hdf5", "drv_gt.hdf5"]
+    monkeypatch.undo()
+    # and a successful one replaces all three (the calibration folder too)
+    (paths["calib_dir"] / "stale.txt").write_text("x")
+    again = write_result(mem, tmp_path / "a", "drv")
+    assert again["camchain"].read_bytes() == before[paths["camchain"].name]
+    assert not (again["calib_dir"] / "stale.txt").exists()
+    assert sorted(p.name for p in (tmp_path / "a").iterdir()) == ["drv_calib", "drv_data.hdf5", "drv_gt.hdf5"]
 
 
 def test_flashing_light_makes_120hz_events():
