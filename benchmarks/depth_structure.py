@@ -25,6 +25,7 @@ accuracy tool, not a speed benchmark: nothing is timed.
 from __future__ import annotations
 
 import argparse
+import sys
 
 import numpy as np
 
@@ -91,7 +92,11 @@ def main(argv=None) -> int:
           "oracle scale per window |")
     print("|---|---|---|---|---|---|")
     for path in args.results:
-        s = depth_structure(args.data, args.gt, path, args.cutoff)
+        try:
+            s = depth_structure(args.data, args.gt, path, args.cutoff)
+        except (OSError, ValueError) as exc:  # the readers' errors name the file and key
+            print(f"depth_structure.py: error: {exc}", file=sys.stderr)
+            return 2
         print(f"| {path} | {s['windows']} | {s['corr']:.2f} | {s['error']:.2f} m | {s['oracle_constant']:.2f} m | "
               f"{s['oracle_scale']:.2f} m |")
     return 0

@@ -173,7 +173,7 @@ def main(argv=None) -> int:
                             args.right_weight, args.objective, args.eps, args.depth_sampling)
     except ValueError as exc:
         raise SystemExit(f"pose_loss_floor: {exc}") from exc
-    print(f"{r['windows']} windows (dt = {args.dt}, every {args.step}th); ARPE deg, mean / median:")
+    print(f"{r['windows']} windows (dt = {args.dt}, one window in {args.step}); ARPE deg, mean / median:")
     for key, what in (("from_gt", "the loss's minimum from the GT motion (GT depth)"),
                       ("from_mean", "the loss's minimum from the mean direction, zero rotation"),
                       ("mean_direction", "the mean direction itself (the constant baseline, an oracle)")):

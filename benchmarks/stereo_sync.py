@@ -10,7 +10,8 @@ For every file (both cameras, MVSEC format; e.g. the simulator's sequences) and 
 stream's times are moved by the shift in memory and the offset estimated
 (:func:`cmax.stereo_sync.estimate_stereo_offset`). Each cell reads ``shift: estimate (correlation there /
 best within the tolerance)``, with ``!`` where :func:`cmax.stereo_sync.check_stereo_sync` would refuse the
-pair and ``?`` where the estimate is inconclusive (its correlation under the required one). An accuracy
+pair and ``?`` where the estimate is inconclusive (its correlation under the required one); ``-`` where
+there is no estimate at all (under about 1.1 s of shared time or 2,000 events, after the shift). An accuracy
 tool: nothing is timed.
 """
 
@@ -70,6 +71,8 @@ def main(argv=None) -> int:
             cells.append(f"{shift:+.0f}: {est.offset_s * 1e3:+.0f}{mark} ({est.correlation:.2f}/"
                          f"{est.best_within(tol):.2f})")
         print(f"{Path(path).name}: " + ", ".join(cells))
+    print("(shift: estimate ms (correlation there / best within the tolerance); ! refused, ? inconclusive, "
+          "- no estimate: too little shared time or too few events)")
     return 0
 
 

@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import json
 import re
+import shlex
 import shutil
 import sys
 import time
@@ -129,7 +130,7 @@ def _cmax(args: list[str], what: str) -> None:
     interrupted one (status 130) KeyboardInterrupt again (the demo's own message, not the subcommand's)."""
     from scripts.cli import main
 
-    _say("$ cmax " + " ".join(args))
+    _say("$ cmax " + shlex.join(args))
     rc = main(args)
     if rc == 130:
         raise KeyboardInterrupt
@@ -183,8 +184,13 @@ def _sequence_problem(name: str, paths: dict, all_windows: bool) -> str | None:
             first, last = float(d.events_array(0, 1)[0, 2]), float(d.events_array(n - 1, n)[0, 2])
         with MvsecGT(paths["gt"]) as gt:
             gt_ts = np.asarray(gt.flow_dist_ts, dtype=np.float64)
+            absent = [] if gt.has("pose") else [("davis/left/pose", "egomotion")]
+            if not any(gt.has(k) for k in ("depth_image_raw", "depth_image_rect")):
+                absent.append(("davis/left/depth_image_raw or depth_image_rect", "depth"))
     except (OSError, ValueError) as exc:  # the readers' format errors are ValueErrors naming file and key
         return str(exc)
+    for key, table in absent:
+        _say(f"cmax demo: note: {paths['gt']}: no {key}, so {name} has no row in the {table} table")
     if all_windows or name not in EVALUATED_SECTIONS:
         return None
     hint = "cmax demo --all-windows scores every window instead"
@@ -202,7 +208,7 @@ def _mvsec_inputs(root: Path, all_windows: bool = False) -> list[tuple[str, dict
     """The MVSEC sequences present under ``root`` with their files; DemoError naming what is missing
     when none is complete, a note for each incomplete one. Each sequence's data, GT, evaluated section
     and calibration are checked here, before anything is solved."""
-    from eval.calibration import CalibrationError, calibration_maps, find_camchain
+    from eval.calibration import CalibrationError, calibration_maps, find_camchain, read_camchain
 
     if not root.is_dir():
         raise DemoError(f"--mvsec {root}: " + ("not a folder" if root.exists() else "no such folder"))
@@ -226,7 +232,8 @@ def _mvsec_inputs(root: Path, all_windows: bool = False) -> list[tuple[str, dict
         else:
             try:
                 camchain = find_camchain(paths["calib"])
-            except CalibrationError as exc:
+                read_camchain(camchain)  # a file that does not parse is found here, before any solve
+            except (CalibrationError, ValueError, OSError) as exc:
                 _say(f"cmax demo: note: {name}: {exc}; the egomotion solver is skipped for it")
                 paths["calib"] = None
             else:

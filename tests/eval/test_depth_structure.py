@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from cmax.mvsec import MvsecData
-from cmax.result_file import ResultWriter, WindowRecord
+from cmax.result_file import ResultWriter, WindowRecord, read_result
 from eval.mvsec_gt import MvsecGT
 from tests.learned._egodepth_data import small_stereo_sequence
 
@@ -49,3 +49,12 @@ def test_exact_doubled_and_constant_depths(seq, tmp_path, capsys):
     assert np.isnan(const["corr"]) and const["oracle_scale"] == pytest.approx(const["oracle_constant"], rel=1e-6)
     assert main([str(seq["data"]), str(seq["gt"]), str(tmp_path / "a.h5")]) == 0
     assert "| 1.00 | 0.00 m |" in capsys.readouterr().out
+    # a result without depth: a one-line error, no traceback
+    from cmax.result_file import write_result
+
+    nodepth = tmp_path / "nodepth.h5"
+    r = read_result(tmp_path / "a.h5", load_flow=True)
+    r.extras.clear()
+    write_result(nodepth, r)
+    assert main([str(seq["data"]), str(seq["gt"]), str(nodepth)]) == 2
+    assert "neither 'depth_m' nor 'inverse_depth'" in capsys.readouterr().err

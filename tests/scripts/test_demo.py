@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import shutil
 
+import h5py
 import pytest
 
 from eval.simulator import simulate
@@ -156,8 +157,30 @@ def test_demo_on_a_folder_laid_out_like_mvsec(checkpoint, tmp_path, capsys):
     with pytest.raises(DemoError, match=r"indoor_flying1 \(.*section.*cmax demo --all-windows scores every window"):
         run_demo(out, mvsec=root, checkpoint=checkpoint, progress=False, jobs=1)
     assert (out / "tables.md").stat().st_mtime_ns == stamp
+    # found before any solve, with a note each: a camchain that does not parse (the egomotion solver is
+    # skipped), a GT without poses or depth (no row in those tables)
+    from scripts.demo import _mvsec_inputs
+
+    camchain = root / "indoor_flying_calib" / "camchain-imucam-indoor_flying1.yaml"
+    good = camchain.read_text()
+    camchain.write_text("cam0: [garbage\n")
+    gt_copy = tmp_path / "gt_copy.hdf5"
+    shutil.copyfile(root / "indoor_flying1_gt.hdf5", gt_copy)
+    with h5py.File(root / "indoor_flying1_gt.hdf5", "a") as f:
+        for key in ("pose", "depth_image_raw", "depth_image_rect"):
+            if f"davis/left/{key}" in f:
+                del f[f"davis/left/{key}"]
+    capsys.readouterr()
+    (name, paths), = _mvsec_inputs(root, all_windows=True)
+    said = capsys.readouterr().out
+    assert name == "indoor_flying1" and paths["calib"] is None
+    assert "camchain-imucam-indoor_flying1.yaml:1" in said and "the egomotion solver is skipped for it" in said
+    assert "no davis/left/pose, so indoor_flying1 has no row in the egomotion table" in said
+    assert "no davis/left/depth_image_raw or depth_image_rect, so indoor_flying1 has no row in the depth table" in said
+    camchain.write_text(good)
+    shutil.copyfile(gt_copy, root / "indoor_flying1_gt.hdf5")
     # a calibration folder without its camchain: the egomotion solver skipped, with a note
-    (root / "indoor_flying_calib" / "camchain-imucam-indoor_flying1.yaml").unlink()
+    camchain.unlink()
     capsys.readouterr()
     rc = main(["demo", "--mvsec", str(root), "--out", str(out), "--checkpoint", str(checkpoint), "--jobs", "1",
                "--all-windows", "--no-progress"])
