@@ -35,7 +35,7 @@ def test_floor_on_a_simulated_drive(seq, capsys):
     assert main([str(seq["data"]), str(seq["gt"]), str(seq["calib_dir"]), "--dt", "4", "--step", "2",
                  "--min-events", "300"]) == 0
     out = capsys.readouterr().out
-    assert f"{r['windows']} windows (dt = 4, every 2th)" in out and f"{r['from_gt'].mean():.2f}" in out
+    assert f"{r['windows']} windows (dt = 4, one window in 2)" in out and f"{r['from_gt'].mean():.2f}" in out
     with pytest.raises(SystemExit, match="no window with"):
         main([str(seq["data"]), str(seq["gt"]), str(seq["calib_dir"]), "--min-events", "10000000"])
 
