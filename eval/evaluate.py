@@ -826,7 +826,9 @@ def evaluate_flow(data_path, gt_path, pred_path, dt: int, protocol: str | FlowPr
                     "pred": _file_id(inp.pred_path), "dt": dt, "camera": camera,
                     "protocol": protocol.to_dict(), "sequence": sequence, "outdoor": outdoor,
                     "section": sec_info, "time_tol_s": time_tol_s}
-        old_figures = [] if resume else _replace_earlier(
+        # a resume checks its inputs against the parts' manifest; without parts to resume, as a new run
+        resuming = resume and (out_dir / PARTS_DIR / "manifest.json").is_file()
+        old_figures = [] if resuming else _replace_earlier(
             out_dir, {k: str(getattr(inp, f"{k}_path").resolve()) for k in ("data", "gt", "pred")}, dt, protocol,
             camera, overwrite)
         out_dir.mkdir(parents=True, exist_ok=True)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -89,6 +90,11 @@ def test_an_earlier_evaluation_of_other_inputs_is_kept_unless_overwrite(evaluate
             "--all-windows"]
     rc, _, err = cli(capsys, *args, "--pred", other, "--figures", 0)
     assert rc == 2 and "holds an evaluation of other inputs (its pred differ)" in err and "--overwrite" in err
+    assert json.loads((out / "metrics.json").read_text()) == first
+    # --resume without parts to resume is a new run there: refused the same way
+    shutil.rmtree(out / ".evaluate_parts")
+    rc, _, err = cli(capsys, *args, "--pred", other, "--figures", 0, "--resume")
+    assert rc == 2 and "holds an evaluation of other inputs" in err
     assert json.loads((out / "metrics.json").read_text()) == first
     # the same inputs again: replaced without asking (nothing is lost), its figures drawn again
     rc, _, err = cli(capsys, *args, "--pred", pred, "--method", "ours", "--sequence", "indoor_flying1",
