@@ -393,6 +393,14 @@ class _Inputs:
 
 # ------------------------------------------------------------------------------------------ flow
 
+def _readable_json(path: Path) -> bool:
+    try:
+        json.loads(path.read_text())
+    except (OSError, ValueError):
+        return False
+    return True
+
+
 def _replace_earlier(out_dir: Path, files: dict, dt: int, protocol: FlowProtocol, camera: str,
                      overwrite: bool) -> list[str]:
     """Refuse (without ``overwrite``) to replace ``out_dir``'s ``metrics.json`` of an evaluation of other
@@ -827,7 +835,7 @@ def evaluate_flow(data_path, gt_path, pred_path, dt: int, protocol: str | FlowPr
                     "protocol": protocol.to_dict(), "sequence": sequence, "outdoor": outdoor,
                     "section": sec_info, "time_tol_s": time_tol_s}
         # a resume checks its inputs against the parts' manifest; without parts to resume, as a new run
-        resuming = resume and (out_dir / PARTS_DIR / "manifest.json").is_file()
+        resuming = resume and _readable_json(out_dir / PARTS_DIR / "manifest.json")
         old_figures = [] if resuming else _replace_earlier(
             out_dir, {k: str(getattr(inp, f"{k}_path").resolve()) for k in ("data", "gt", "pred")}, dt, protocol,
             camera, overwrite)

@@ -50,6 +50,7 @@ import shlex
 import shutil
 import sys
 import time
+import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -189,18 +190,17 @@ def _sequence_problem(name: str, paths: dict, all_windows: bool) -> str | None:
                 absent.append(("davis/left/depth_image_raw or depth_image_rect", "depth"))
     except (OSError, ValueError) as exc:  # the readers' format errors are ValueErrors naming file and key
         return str(exc)
-    for key, table in absent:
+    if not (all_windows or name not in EVALUATED_SECTIONS):
+        hint = "cmax demo --all-windows scores every window instead"
+        try:
+            t0, t1 = section_time_range(name, first_event_t_s=first, gt_ts=gt_ts)
+        except ProtocolError as exc:
+            return f"{paths['gt']}: {exc}; {hint}"
+        if not (t0 < last and t1 > first):
+            return (f"its evaluated section, [{t0:.3f}, {t1:.3f}] s, lies outside its events, [{first:.3f}, "
+                    f"{last:.3f}] s; {hint}")
+    for key, table in absent:  # a sequence that is scored, without some of the tables
         _say(f"cmax demo: note: {paths['gt']}: no {key}, so {name} has no row in the {table} table")
-    if all_windows or name not in EVALUATED_SECTIONS:
-        return None
-    hint = "cmax demo --all-windows scores every window instead"
-    try:
-        t0, t1 = section_time_range(name, first_event_t_s=first, gt_ts=gt_ts)
-    except ProtocolError as exc:
-        return f"{paths['gt']}: {exc}; {hint}"
-    if not (t0 < last and t1 > first):
-        return (f"its evaluated section, [{t0:.3f}, {t1:.3f}] s, lies outside its events, [{first:.3f}, "
-                f"{last:.3f}] s; {hint}")
     return None
 
 
@@ -232,9 +232,12 @@ def _mvsec_inputs(root: Path, all_windows: bool = False) -> list[tuple[str, dict
         else:
             try:
                 camchain = find_camchain(paths["calib"])
-                read_camchain(camchain)  # a file that does not parse is found here, before any solve
+                with warnings.catch_warnings():  # the solver's own reading warns, once
+                    warnings.simplefilter("ignore")
+                    read_camchain(camchain)  # a file that does not parse is found here, before any solve
             except (CalibrationError, ValueError, OSError) as exc:
-                _say(f"cmax demo: note: {name}: {exc}; the egomotion solver is skipped for it")
+                where = "" if str(paths["calib"]) in str(exc) else f"{paths['calib']}: "
+                _say(f"cmax demo: note: {name}: {where}{exc}; the egomotion solver is skipped for it")
                 paths["calib"] = None
             else:
                 # a real camera's lens: the egomotion solvers run on events rectified with the folder's maps

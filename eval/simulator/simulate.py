@@ -459,22 +459,53 @@ def write_result(result: SimResult, out_dir, name: str) -> dict:
 
     final = Path(out_dir)
     final.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{name}.", suffix=".tmp", dir=final))
+    _drop_stale_temporaries(final, name)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{name}.{os.getpid()}.", suffix=".tmp", dir=final))
     try:
         paths = _write_result_files(result, tmp, name)
-        moved = {}
-        for key in ("data", "gt", "calib_dir"):
-            target = final / paths[key].name
-            if target.is_dir() and not target.is_symlink():
-                shutil.rmtree(target)
-            os.replace(paths[key], target)
-            moved[key] = target
+        keys = ("data", "gt", "calib_dir")
+        targets = {k: final / paths[k].name for k in keys}
+        # the earlier outputs are moved aside first (files, folders or links alike), and back if a move fails
+        old = tmp / "earlier"
+        old.mkdir()
+        aside, done = {}, []
+        try:
+            for k in keys:
+                if targets[k].exists() or targets[k].is_symlink():
+                    os.replace(targets[k], old / targets[k].name)
+                    aside[k] = old / targets[k].name
+            for k in keys:
+                os.replace(paths[k], targets[k])
+                done.append(k)
+        except BaseException:
+            for k in reversed(done):
+                os.replace(targets[k], paths[k])
+            for k, earlier in aside.items():
+                os.replace(earlier, targets[k])
+            raise
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    calib = moved["calib_dir"]
-    return {"data": moved["data"], "gt": moved["gt"], "calib_dir": calib,
+    calib = targets["calib_dir"]
+    return {"data": targets["data"], "gt": targets["gt"], "calib_dir": calib,
             "camchain": calib / paths["camchain"].name,
             "rectification_maps": [calib / m.name for m in paths["rectification_maps"]]}
+
+
+def _drop_stale_temporaries(folder: Path, name: str) -> None:
+    """Remove the temporary folders :func:`write_result` left in ``folder`` for ``name`` when its process was
+    killed (``.NAME.PID.*.tmp`` of a process that no longer runs)."""
+    import shutil
+
+    for tmp in folder.glob(f".{name}.*.tmp"):
+        pid = tmp.name[len(name) + 2:].split(".", 1)[0]
+        if not pid.isdigit() or int(pid) == os.getpid():
+            continue
+        try:
+            os.kill(int(pid), 0)
+        except ProcessLookupError:
+            shutil.rmtree(tmp, ignore_errors=True)
+        except OSError:
+            pass  # another user's running process
 
 
 def _write_result_files(result: SimResult, out: Path, name: str) -> dict:

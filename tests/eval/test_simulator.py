@@ -3,6 +3,9 @@ determinism, MVSEC round trip and the 120 Hz flashing light."""
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
+
 import h5py
 import numpy as np
 import pytest
@@ -291,12 +294,30 @@ def test_write_and_read_back(tmp_path, monkeypatch):
     assert {p.name: p.read_bytes() for p in (paths["data"], paths["gt"], paths["camchain"])} == before
     assert sorted(p.name for p in (tmp_path / "a").iterdir()) == ["drv_calib", "drv_data.hdf5", "drv_gt.hdf5"]
     monkeypatch.undo()
+    # a move into place that fails part way puts the earlier three back
+    real_replace = os.replace
+
+    def replace(src, dst):  # the new calibration folder's move fails
+        if Path(dst).name == "drv_calib" and Path(src).parent.name.endswith(".tmp"):
+            raise OSError("cross-device link (test)")
+        real_replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", replace)
+    with pytest.raises(OSError, match="cross-device"):
+        write_result(mem, tmp_path / "a", "drv")
+    monkeypatch.undo()
+    assert {p.name: p.read_bytes() for p in (paths["data"], paths["gt"], paths["camchain"])} == before
+    assert sorted(p.name for p in (tmp_path / "a").iterdir()) == ["drv_calib", "drv_data.hdf5", "drv_gt.hdf5"]
+    # the temporary folder of a killed run is removed by the next write; a running process's is kept
+    (tmp_path / "a" / ".drv.999999999.abc.tmp").mkdir()
+    (tmp_path / "a" / f".drv.{os.getpid()}.abc.tmp").mkdir()
     # and a successful one replaces all three (the calibration folder too)
     (paths["calib_dir"] / "stale.txt").write_text("x")
     again = write_result(mem, tmp_path / "a", "drv")
     assert again["camchain"].read_bytes() == before[paths["camchain"].name]
     assert not (again["calib_dir"] / "stale.txt").exists()
-    assert sorted(p.name for p in (tmp_path / "a").iterdir()) == ["drv_calib", "drv_data.hdf5", "drv_gt.hdf5"]
+    assert sorted(p.name for p in (tmp_path / "a").iterdir()) == [f".drv.{os.getpid()}.abc.tmp", "drv_calib",
+                                                                   "drv_data.hdf5", "drv_gt.hdf5"]
 
 
 def test_flashing_light_makes_120hz_events():
