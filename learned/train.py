@@ -449,8 +449,8 @@ def _sha256(path: Path) -> str:
 def path_fingerprint(key: str, value) -> list | None:
     """What a resume compares of a path field where the path itself changed (the run's files moved), or
     None where a file is missing: for ``calib``, the name and sha256 of its camchain YAML and of the
-    rectification maps beside it (small files, all that is read); for other fields (teacher files, the
-    validation files), each file's name and size, as :func:`data_fingerprint` does for the data."""
+    rectification maps beside it (small files, all that is read); for other fields (the teacher files), each
+    file's name and size, as :func:`data_fingerprint` does for the data."""
     if value is None:
         return None
     if key == "calib":
