@@ -52,7 +52,7 @@ import numpy as np
 from scipy.optimize import minimize
 
 from .camera import PinholeCamera
-from .events import Events, distinct_pixels
+from .events import Events, check_window, distinct_pixels
 from .fused_bfgs import minimize_linear_field
 from .motion_models import DenseRigidBasis, RigidField, RotationField, rotation_basis
 from .patch_flow import PatchFlowConfig, PatchFlowSolver, _blas_controller
@@ -292,11 +292,12 @@ class RotationSolver:
     def _prepare(self, events: Events, t0_s: float, t1_s: float) -> _Window | str:
         n = len(events)
         duration = float(t1_s) - float(t0_s)
+        self.camera.check_sensor_size(events.sensor_size)
+        check_window(events, t0_s, t1_s, self.shape)
         if not duration > 0 or (n > 1 and events.t[-1] <= events.t[0]):
             return "zero_duration"
         if n < max(1, self.config.min_events):
             return "too_few_events"
-        self.camera.check_sensor_size(events.sensor_size)
         if distinct_pixels(events, self.shape[1], self.config.min_pixels) < self.config.min_pixels:
             return "too_few_pixels"
         x = events.x.astype(np.float64)

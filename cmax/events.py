@@ -22,6 +22,7 @@ __all__ = [
     "Events",
     "EventValuesError",
     "EventsError",
+    "check_window",
     "from_arrays",
     "from_mvsec",
     "from_structured",
@@ -120,6 +121,29 @@ class Events:
         while count > 1 and start + (count - 1) * window_s > last:
             count -= 1
         return [(start + k * window_s, start + (k + 1) * window_s) for k in range(count)]
+
+
+def check_window(events: Events, t0_s: float, t1_s: float, sensor_size: tuple[int, int]) -> None:
+    """What a solver needs of its window, beyond what :class:`Events` guarantees: finite bounds; events
+    inside them (up to 5 % of the window's length either side: a boundary event of an index convention);
+    and, for events without a sensor size, coordinates on the ``sensor_size`` (H, W) the solver works on.
+    Raises :class:`EventsError` naming the problem."""
+    t0, t1 = float(t0_s), float(t1_s)
+    if not (np.isfinite(t0) and np.isfinite(t1)):
+        raise EventsError(f"window bounds must be finite, got [{t0_s}, {t1_s}]")
+    n = len(events)
+    if n == 0 or not t1 > t0:  # no window: the solver flags it zero_duration
+        return
+    slack = 0.05 * (t1 - t0)
+    first, last = float(events.t[0]), float(events.t[-1])
+    if first < t0 - slack or last > t1 + slack:
+        raise EventsError(f"the events span [{first!r}, {last!r}] s, outside the window [{t0!r}, {t1!r}] s: pass "
+                          "the window's own events (Events.slice_time)")
+    if events.sensor_size is None:
+        h, w = int(sensor_size[0]), int(sensor_size[1])
+        if events.x.min() < 0 or events.y.min() < 0 or events.x.max() > w - 1 or events.y.max() > h - 1:
+            raise EventsError(f"event coordinates x in [{events.x.min()}, {events.x.max()}], y in [{events.y.min()}, "
+                              f"{events.y.max()}] lie outside the solver's {h}x{w} sensor")
 
 
 def normalised_time(t_s: np.ndarray, t0_s: float, t1_s: float) -> np.ndarray:

@@ -428,8 +428,34 @@ def _f64(a, name, n=None):
     return arr
 
 
+def _image_shape(shape) -> tuple[int, int]:
+    """(H, W) of an image size argument: two positive integers."""
+    try:
+        h, w = (int(d) for d in shape)
+    except (TypeError, ValueError):
+        raise ValueError(f"shape must be (height, width), two positive integers, got {shape!r}") from None
+    if h < 1 or w < 1 or (h, w) != tuple(shape):
+        raise ValueError(f"shape must be (height, width), two positive integers, got {shape!r}")
+    return h, w
+
+
+def _channel_images(image, name: str) -> np.ndarray:
+    """A (C, H, W) float64 contiguous copy of a (C, H, W) or (H, W) image with C, H, W >= 1."""
+    img = np.ascontiguousarray(image, dtype=np.float64)
+    if img.ndim == 2:
+        img = img[None]
+    if img.ndim != 3 or min(img.shape) < 1:
+        raise ValueError(f"{name} must be (C, H, W) or (H, W) with every size >= 1, got shape {np.shape(image)}")
+    return img
+
+
 def _channels(pol, n, name="pol", num_channels=2):
-    c = np.ascontiguousarray(pol, dtype=np.int64)
+    raw = np.asarray(pol)
+    fractional = raw.dtype.kind == "f" and not np.all(np.isfinite(raw) & (raw == np.round(raw)))
+    if raw.dtype.kind not in "biuf" or fractional:
+        raise ValueError(f"{name} must hold integer channel indices, got {raw.dtype} values"
+                         + (" (use polarity_channel(p) for p in {-1, +1})" if name == "pol" else ""))
+    c = np.ascontiguousarray(raw, dtype=np.int64)
     if c.ndim != 1 or c.shape[0] != n:
         raise ValueError(f"{name} must be 1-D with {n} entries, got shape {c.shape}")
     if n and (c.min() < 0 or c.max() >= num_channels):
@@ -458,12 +484,15 @@ def splat(xw, yw, shape: tuple[int, int], channel=None, weight=None, num_channel
 
     ``channel`` (int per point, default 0) picks the image; ``weight`` (default 1) scales each point.
     """
+    h, w = _image_shape(shape)
+    if isinstance(num_channels, bool) or not isinstance(num_channels, (int, np.integer)) or num_channels < 1:
+        raise ValueError(f"num_channels must be an integer >= 1, got {num_channels!r}")
     xw = _f64(xw, "xw")
     n = xw.shape[0]
     yw = _f64(yw, "yw", n)
     ch = np.zeros(n, np.int64) if channel is None else _channels(channel, n, "channel", num_channels)
     wt = np.ones(n) if weight is None else _f64(weight, "weight", n)
-    return _splat_kernel(xw, yw, ch, wt, int(num_channels), int(shape[0]), int(shape[1]))
+    return _splat_kernel(xw, yw, ch, wt, int(num_channels), h, w)
 
 
 def sample(image: np.ndarray, xw, yw, channel=None) -> np.ndarray:
@@ -471,9 +500,7 @@ def sample(image: np.ndarray, xw, yw, channel=None) -> np.ndarray:
 
     ``sum_q k_b(q_x - xw) k_b(q_y - yw) image[channel, q]`` per point, float64 (N,).
     """
-    img = np.ascontiguousarray(image, dtype=np.float64)
-    if img.ndim == 2:
-        img = img[None]
+    img = _channel_images(image, "image")
     xw = _f64(xw, "xw")
     n = xw.shape[0]
     yw = _f64(yw, "yw", n)
@@ -483,9 +510,7 @@ def sample(image: np.ndarray, xw, yw, channel=None) -> np.ndarray:
 
 def splat_vjp(xw, yw, grad_image: np.ndarray, channel=None, weight=None):
     """Vector-Jacobian product of :func:`splat`: given dL/dImage (C, H, W), return (dL/dxw, dL/dyw)."""
-    g = np.ascontiguousarray(grad_image, dtype=np.float64)
-    if g.ndim == 2:
-        g = g[None]
+    g = _channel_images(grad_image, "grad_image")
     xw = _f64(xw, "xw")
     n = xw.shape[0]
     yw = _f64(yw, "yw", n)
@@ -537,8 +562,10 @@ class TimestampLoss:
         self.tau_refs = np.ascontiguousarray(tau_refs, dtype=np.float64).ravel()
         if self.tau_refs.size == 0:
             raise ValueError("at least one reference time is needed")
-        if not eps >= 0:
-            raise ValueError(f"eps must be >= 0, got {eps}")
+        if not np.all(np.isfinite(self.tau_refs)):
+            raise ValueError(f"tau_refs must be finite, got {self.tau_refs.tolist()}")
+        if not (eps >= 0 and np.isfinite(eps)):
+            raise ValueError(f"eps must be a finite number >= 0, got {eps}")
         self.eps = float(eps)
         self.normalize = normalize_mode(normalize)
         self._mode = NORMALIZE_MODES.index(self.normalize)
@@ -548,6 +575,25 @@ class TimestampLoss:
         self._touched = np.zeros(min(size, 4096), dtype=np.int64)
         self.last_losses = np.zeros(self.tau_refs.size)
         self.last_counts = np.zeros(self.tau_refs.size, dtype=np.int64)
+        self._pol_checked = None
+
+    def _check(self, x, y, tau, pol, u, v, out=None) -> int:
+        """The events' count, after the checks that keep the kernel inside its buffers: one length for
+        every array (and ``out``) and channel indices in {0, 1}. The channel check is made once per ``pol``
+        array object (a solver passes the same one at every evaluation; do not change it in place)."""
+        n = x.shape[0]
+        if not all(getattr(a, "ndim", 0) == 1 and a.shape[0] == n for a in (y, tau, pol, u, v)):
+            raise ValueError(f"x, y, tau, pol, u, v must be 1-D arrays of one length ({n} for x), got "
+                             + ", ".join(str(getattr(a, "shape", None)) for a in (y, tau, pol, u, v)))
+        if out is not None and not all(getattr(a, "shape", None) == (n,) for a in out):
+            raise ValueError(f"out must be two ({n},) arrays")
+        if pol is not self._pol_checked:
+            if pol.dtype != np.int64:
+                raise TypeError(f"pol must be int64 channel indices (polarity_channel(p)), got {pol.dtype}")
+            if n and (pol.min() < 0 or pol.max() > 1):
+                raise ValueError(f"pol must hold channel indices 0 or 1, got [{pol.min()}, {pol.max()}]")
+            self._pol_checked = pol
+        return n
 
     @property
     def last_touched(self) -> float:
@@ -562,11 +608,12 @@ class TimestampLoss:
     def __call__(self, x, y, tau, pol, u, v, grad: bool = True, out=None):
         """Loss and, when ``grad``, its gradient (dL/du, dL/dv) per event (float64 arrays).
 
-        ``x, y, tau, u, v`` are float64 and ``pol`` int64 (0/1) 1-D arrays of one length; use
-        :func:`timestamp_loss` for validated, converting input. ``out``: with ``grad``, two contiguous
-        float64 (N,) arrays (unchecked) the gradient is written to and returned as, instead of new ones.
+        ``x, y, tau, u, v`` are float64 and ``pol`` int64 (0/1) 1-D arrays of one length (lengths and
+        channels are checked, not values; use :func:`timestamp_loss` for validated, converting input).
+        ``out``: with ``grad``, two contiguous float64 (N,) arrays the gradient is written to and returned
+        as, instead of new ones.
         """
-        n = x.shape[0]
+        n = self._check(x, y, tau, pol, u, v, out if grad else None)
         self._prepare(n)
         if grad and out is not None:
             gu, gv = out
@@ -583,7 +630,7 @@ class TimestampLoss:
         at every reference time, so every reference has the same images, loss and touched cells. The
         result, ``last_losses`` and ``last_counts`` are bit-identical to that call's (the total is summed
         in the same order), at 1 / len(tau_refs) of its cost."""
-        n = x.shape[0]
+        n = self._check(x, y, tau, pol, x, x)
         self._prepare(n)
         zero = np.zeros(n)
         one, count = np.zeros(1), np.zeros(1, dtype=np.int64)

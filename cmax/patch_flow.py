@@ -59,7 +59,7 @@ from numba import njit
 from scipy.optimize import minimize
 from threadpoolctl import ThreadpoolController
 
-from .events import Events, distinct_pixels
+from .events import Events, check_window, distinct_pixels
 from .loss_kernels import TimestampLoss, splat
 from .patch_model import MODELS, PatchGrid, PatchSampler
 from .patch_scores import constant_patch_scores, patch_scores
@@ -215,6 +215,8 @@ class PatchFlowConfig:
             raise ValueError("level and search scales must be in (0, 1]")
         if len(self.tau_refs) < 1:
             raise ValueError("at least one reference time is needed")
+        if not all(np.isfinite(t) for t in self.tau_refs):
+            raise ValueError(f"tau_refs must be finite, got {self.tau_refs}")
         if len(self.max_iter) != len(self.level_scales):
             raise ValueError(f"max_iter needs one entry per level ({len(self.level_scales)}), got {self.max_iter}")
         if len(self.level_max_events) != len(self.level_scales):
@@ -225,8 +227,8 @@ class PatchFlowConfig:
             raise ValueError(f"dither needs one entry per level ({len(self.level_scales)})")
         if not (self.eps >= 0 and self.smooth_weight >= 0 and self.smooth_eps > 0 and min(self.dither) >= 0):
             raise ValueError("eps, smooth_weight and dither must be >= 0 and smooth_eps > 0")
-        if self.canvas_margin_px <= 0:
-            raise ValueError("canvas_margin_px must be > 0 (it also bounds the flow, px per window)")
+        if not self.canvas_margin_px > 0 or not np.isfinite(self.canvas_margin_px):
+            raise ValueError("canvas_margin_px must be a finite number > 0 (it also bounds the flow, px per window)")
         if self.search_range_px > self.canvas_margin_px:
             raise ValueError("search_range_px must not exceed canvas_margin_px")
         if self.refine_block_px < 0 or not self.refine_min_diff_px >= 0:
@@ -761,12 +763,13 @@ class PatchFlowSolver:
                               np.zeros((2, gh, gw), np.float32), float("nan"), float("nan"), 0, 0,
                               time.perf_counter() - start, status, n)
 
+        if events.sensor_size is not None and tuple(events.sensor_size) != self.shape:
+            raise ValueError(f"events' sensor size {events.sensor_size} does not match the solver's {self.shape}")
+        check_window(events, t0_s, t1_s, self.shape)
         if not duration > 0 or (n > 1 and events.t[-1] <= events.t[0]):
             return flagged("zero_duration")
         if n < max(1, c.min_events):
             return flagged("too_few_events")
-        if events.sensor_size is not None and tuple(events.sensor_size) != self.shape:
-            raise ValueError(f"events' sensor size {events.sensor_size} does not match the solver's {self.shape}")
         if distinct_pixels(events, w, c.min_pixels) < c.min_pixels:
             return flagged("too_few_pixels")
 

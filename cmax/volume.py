@@ -167,6 +167,8 @@ def event_volume(events: Events, num_bins: int = 9, sensor_size: tuple[int, int]
         return np.zeros((channels, height, width), dtype=np.float32)
     t0 = float(events.t[0]) if t0_s is None else float(t0_s)
     t1 = float(events.t[-1]) if t1_s is None else float(t1_s)
+    if not (np.isfinite(t0) and np.isfinite(t1)):
+        raise EventsError(f"window bounds must be finite, got [{t0}, {t1}]")
     if not t1 > t0:
         if n == 1 and t0_s is None and t1_s is None:
             t1 = t0  # a single event: t* = 0, bin 0

@@ -654,6 +654,8 @@ def _evaluate_egomotion(inp: _Inputs, ks: list[int]) -> dict | None:
             continue
         T0, T1 = pose_at(pts, poses, t0), pose_at(pts, poses, t1)
         rel = relative_pose(T0, T1)
+        if not np.all(np.isfinite(rel)):
+            continue  # no GT pose there (NaN in the GT file)
         r_pred.append(_rotvec_to_matrix(wk * (t1 - t0)))
         r_gt.append(rel[:3, :3])
         used.append(k)

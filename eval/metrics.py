@@ -271,6 +271,14 @@ def rotation_angle_rad(R) -> np.ndarray:
     return np.arctan2(sin, cos)
 
 
+def _finite_nonempty(pred: np.ndarray, gt: np.ndarray, what: str) -> None:
+    if pred.size == 0:
+        raise MetricsError(f"no {what} to score")
+    bad = int(np.sum(~np.isfinite(pred))), int(np.sum(~np.isfinite(gt)))
+    if any(bad):
+        raise MetricsError(f"{what} hold NaN/inf ({bad[0]} predicted values, {bad[1]} GT)")
+
+
 def arre_rad(R_pred, R_gt, norm: str = "angle") -> float:
     """Average relative rotation error ``mean ||logm(R_pred^T R_gt)||`` in radians.
 
@@ -283,6 +291,7 @@ def arre_rad(R_pred, R_gt, norm: str = "angle") -> float:
     rg = np.asarray(R_gt, dtype=np.float64)
     if rp.shape != rg.shape or rp.shape[-2:] != (3, 3) or rp.ndim not in (2, 3):
         raise MetricsError(f"rotations must be matching (3, 3) or (N, 3, 3), got {rp.shape} and {rg.shape}")
+    _finite_nonempty(rp, rg, "rotations")
     theta = rotation_angle_rad(np.swapaxes(rp, -1, -2) @ rg)
     if norm == "angle":
         return float(np.mean(theta))
@@ -302,6 +311,7 @@ def arpe_deg(t_pred, t_gt) -> float:
     b = np.asarray(t_gt, dtype=np.float64)
     if a.shape != b.shape or a.shape[-1] != 3 or a.ndim not in (1, 2):
         raise MetricsError(f"translations must be matching (3,) or (N, 3), got {a.shape} and {b.shape}")
+    _finite_nonempty(a, b, "translations")
     na = np.linalg.norm(a, axis=-1)
     nb = np.linalg.norm(b, axis=-1)
     if np.any(na == 0) or np.any(nb == 0):

@@ -13,7 +13,7 @@ from cmax.egomotion import (
     solve_rotation,
     sphere_directions,
 )
-from cmax.events import distinct_pixels, from_arrays
+from cmax.events import EventsError, distinct_pixels, from_arrays
 from cmax.motion_models import rigid_flow_dense
 from cmax.patch_flow import PatchFlowConfig, PatchFlowSolver
 from cmax.stereo import StereoEgomotionSolver
@@ -323,6 +323,11 @@ def test_bad_input():
     r = EgomotionSolver(CAM).solve(few, win.t0_s, win.t1_s)
     assert r.status == "too_few_events" and np.all(np.isnan(r.angular_velocity_rad_per_s))
     assert RotationSolver(CAM).solve(win.events, 1.0, 1.0).status == "zero_duration"
+    # a window that is not the events': an error, not an "ok" rotation from the wrong data
+    with pytest.raises(EventsError, match="outside the window"):
+        RotationSolver(CAM).solve(win.events, win.t0_s + 10.0, win.t1_s + 10.0)
+    with pytest.raises(EventsError, match="window bounds must be finite"):
+        EgomotionSolver(CAM).solve(win.events, -np.inf, win.t1_s)
     with pytest.raises(TypeError, match="PinholeCamera"):
         RotationSolver((200.0, 200.0))
     with pytest.raises(ValueError, match="one entry per level"):

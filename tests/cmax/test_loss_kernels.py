@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 from cmax.loss_kernels import (
     TimestampLoss,
     polarity_channel,
+    sample,
     splat,
     splat_vjp,
     timestamp_images,
@@ -116,6 +117,17 @@ def test_splat_bad_input():
         splat(np.zeros((2, 2)), np.zeros(4), (H, W))
     with pytest.raises(ValueError, match=r"channel must hold channel indices in \[0, 2\)"):
         splat([0.0], [0.0], (H, W), channel=[2], num_channels=2)
+    # sizes that sent the kernels outside their arrays (a segfault or garbage before)
+    with pytest.raises(ValueError, match="num_channels must be an integer >= 1"):
+        splat([1.0], [1.0], (H, W), num_channels=0)
+    for shape in ((-6, 8), (6, 8, 3), (6.5, 8)):
+        with pytest.raises(ValueError, match="shape must be \\(height, width\\)"):
+            splat([1.0], [1.0], shape)
+    for bad in (np.zeros((0, 5, 5)), np.zeros(5), np.zeros((1, 1, 5, 5))):
+        with pytest.raises(ValueError, match="must be \\(C, H, W\\) or \\(H, W\\)"):
+            sample(bad, [1.0], [1.0])
+        with pytest.raises(ValueError, match="must be \\(C, H, W\\) or \\(H, W\\)"):
+            splat_vjp([1.0], [1.0], bad)
 
 
 # ---------------------------------------------------------------- timestamp images and loss values
@@ -233,8 +245,24 @@ def test_timestamp_loss_bad_input():
         timestamp_loss(x, y, tau, pol, u, v, (0, W))
     with pytest.raises(ValueError, match="at least one reference"):
         timestamp_loss(x, y, tau, pol, u, v, (H, W), tau_refs=())
-    with pytest.raises(ValueError, match="eps must be >= 0"):
-        timestamp_loss(x, y, tau, pol, u, v, (H, W), eps=-1.0)
+    for eps in (-1.0, np.inf):
+        with pytest.raises(ValueError, match="eps must be a finite number >= 0"):
+            timestamp_loss(x, y, tau, pol, u, v, (H, W), eps=eps)
+    with pytest.raises(ValueError, match="tau_refs must be finite"):
+        timestamp_loss(x, y, tau, pol, u, v, (H, W), tau_refs=(np.nan,))
+    with pytest.raises(ValueError, match="integer channel indices"):
+        timestamp_loss(x, y, tau, pol * 0.9, u, v, (H, W))  # silently truncated to 0 before
+    # the reusable TimestampLoss checks what keeps its kernel in its buffers (a segfault before)
+    fn = TimestampLoss((H, W))
+    xs, ys, ts, us, vs = (np.ascontiguousarray(a, dtype=np.float64) for a in (x, y, tau, u, v))
+    with pytest.raises(ValueError, match="pol must hold channel indices 0 or 1, got"):
+        fn(xs, ys, ts, np.asarray(pol, np.int64) + 5, us, vs)
+    with pytest.raises(ValueError, match="one length"):
+        fn(xs, ys[:-1], ts, np.asarray(pol, np.int64), us, vs)
+    with pytest.raises(TypeError, match="pol must be int64"):
+        fn(xs, ys, ts, np.asarray(pol, np.float64), us, vs)
+    with pytest.raises(ValueError, match="out must be two"):
+        fn(xs, ys, ts, np.asarray(pol, np.int64), us, vs, out=(np.empty(2), np.empty(2)))
 
 
 # ---------------------------------------------------------------- gradients

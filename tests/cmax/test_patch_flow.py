@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.ndimage import gaussian_filter
 
-from cmax.events import from_arrays, load_npz
+from cmax.events import EventsError, from_arrays, load_npz
 from cmax.loss_kernels import timestamp_images
 from cmax.objectives import iwe
 from cmax.patch_flow import PatchFlowConfig, PatchFlowSolver, solve_patch_flow
@@ -138,13 +138,32 @@ def test_flagged_windows(solver, windows):
 def test_sensor_size_mismatch_is_an_error(windows):
     with pytest.raises(ValueError, match="sensor size"):
         PatchFlowSolver((100, 100)).solve(windows["translation"].events, 0.0, 1.0)
+    # found before the window's other checks: a window too small to solve is refused the same way
+    with pytest.raises(ValueError, match="sensor size"):
+        PatchFlowSolver((100, 100)).solve(windows["translation"].events.slice_index(0, 5), 0.0, 1.0)
+
+
+def test_a_window_that_is_not_the_events_is_an_error(solver, windows):
+    """Events outside the window, non-finite bounds, or (without a sensor size) coordinates off the solver's
+    sensor: an error naming it, not an "ok" answer from the wrong data (a loss of 1e5 before)."""
+    events = windows["translation"].events
+    with pytest.raises(EventsError, match=r"outside the window \[10.0, 11.0\] s"):
+        solver.solve(events, 10.0, 11.0)
+    for t0, t1 in ((-np.inf, 1.0), (0.0, np.inf), (np.nan, 1.0)):
+        with pytest.raises(EventsError, match="window bounds must be finite"):
+            solver.solve(events, t0, t1)
+    loose = from_arrays(events.x * 10, events.y * 10, events.t, events.p)  # no sensor size
+    with pytest.raises(EventsError, match="lie outside the solver's"):
+        solver.solve(loose, 0.0, 1.0)
+    # a boundary event a little outside (an index convention) is within the 5 % slack
+    assert solver.solve(events, 0.0, 0.98).status == "ok"
 
 
 @pytest.mark.parametrize("kwargs", [
     {"model": "spline"}, {"patch_size": 0}, {"level_scales": (0.5, 1.0)}, {"level_scales": (0, 0.25, 0.5, 1)},
     {"tau_refs": ()}, {"max_iter": (10,)}, {"eps": -1.0}, {"smooth_eps": 0.0}, {"canvas_margin_px": -1},
     {"final_min_diff_px": -1.0}, {"propagation_min_diff_px": -0.5}, {"final_context_rings": -1},
-    {"no_motion_exit_ratio": -1.0},
+    {"no_motion_exit_ratio": -1.0}, {"tau_refs": (np.nan,)}, {"canvas_margin_px": np.nan},
 ])
 def test_config_validation(kwargs):
     with pytest.raises(ValueError):

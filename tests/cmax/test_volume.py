@@ -153,6 +153,8 @@ def test_bad_input():
         event_volume(same_t, 3, (H, W))
     with pytest.raises(EventsError, match="zero_duration"):
         event_volume(ev, 3, (H, W), t0_s=1.0, t1_s=1.0)
+    with pytest.raises(EventsError, match="window bounds must be finite"):
+        event_volume(ev, 3, (H, W), t0_s=-np.inf)  # an all-zero volume before
     with pytest.raises(ValueError, match="num_threads"):
         event_volume(ev, 3, (H, W), num_threads=0)
 

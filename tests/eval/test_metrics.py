@@ -305,6 +305,17 @@ def test_arpe_cases():
     assert arpe_deg([[1, 0, 0], [1, 0, 0]], [[0, 0, 5], [1, 1, 0]]) == pytest.approx((90 + 45) / 2)
     with pytest.raises(MetricsError, match="zero translations"):
         arpe_deg([0, 0, 0], [1, 0, 0])
+    # NaN and empty inputs: an error, not a NaN mean
+    with pytest.raises(MetricsError, match=r"translations hold NaN/inf \(1 predicted values, 0 GT\)"):
+        arpe_deg([np.nan, 0, 1], [0, 0, 1])
+    with pytest.raises(MetricsError, match="no translations to score"):
+        arpe_deg(np.zeros((0, 3)), np.zeros((0, 3)))
+    bad = np.eye(3)
+    bad[0, 0] = np.nan
+    with pytest.raises(MetricsError, match="rotations hold NaN/inf"):
+        arre_rad(bad, np.eye(3))
+    with pytest.raises(MetricsError, match="no rotations to score"):
+        arre_rad(np.zeros((0, 3, 3)), np.zeros((0, 3, 3)))
 
 
 def test_relative_pose_and_interpolation():
