@@ -65,6 +65,7 @@ if (_fallback := _cache_fallback()) is not None:
     os.environ["NUMBA_CACHE_DIR"] = _fallback
 
 import numba  # noqa: E402
+import numpy as np  # noqa: E402
 
 if "NUMBA_THREADING_LAYER" in os.environ:
     numba.config.THREADING_LAYER = os.environ["NUMBA_THREADING_LAYER"]
@@ -155,7 +156,7 @@ drop_stale_caches(os.path.dirname(os.path.abspath(__file__)), "cmax")
 
 def check_num_threads(num_threads: int) -> int:
     """Validate a thread count argument (1 .. the number of numba threads available)."""
+    if isinstance(num_threads, bool) or not isinstance(num_threads, (int, np.integer)) or num_threads < 1:
+        raise ValueError(f"num_threads must be an integer >= 1, got {num_threads!r}")
     n = int(num_threads)
-    if n < 1:
-        raise ValueError(f"num_threads must be >= 1, got {num_threads}")
     return min(n, numba.config.NUMBA_NUM_THREADS)

@@ -254,8 +254,21 @@ def from_arrays(x, y, t, p, sensor_size: tuple[int, int] | None = None, *,
     ys = arrays[1].astype(np.float32)
     ts = _convert_time(arrays[2], time_unit)
     ps = _convert_polarity(arrays[3])
-    size = None if sensor_size is None else (int(sensor_size[0]), int(sensor_size[1]))
-    return Events(xs, ys, ts, ps, size)
+    return Events(xs, ys, ts, ps, _sensor_size(sensor_size))
+
+
+def _sensor_size(sensor_size) -> tuple[int, int] | None:
+    """``(height, width)`` as two ints, or None; anything but two positive whole numbers is an error (not
+    truncated: (60, 80, 3) or (60.7, 80.2) are mistakes)."""
+    if sensor_size is None:
+        return None
+    try:
+        values = [float(v) for v in sensor_size]
+    except (TypeError, ValueError):
+        raise EventsError(f"sensor_size must be (height, width), two positive integers, got {sensor_size!r}") from None
+    if len(values) != 2 or not all(np.isfinite(v) and v >= 1 and v == round(v) for v in values):
+        raise EventsError(f"sensor_size must be (height, width), two positive integers, got {sensor_size!r}")
+    return int(values[0]), int(values[1])
 
 
 def from_mvsec(array, sensor_size: tuple[int, int] | None = (260, 346)) -> Events:

@@ -217,6 +217,11 @@ class PatchFlowConfig:
             raise ValueError("at least one reference time is needed")
         if not all(np.isfinite(t) for t in self.tau_refs):
             raise ValueError(f"tau_refs must be finite, got {self.tau_refs}")
+        for name in ("ftol", "min_events", "min_events_per_patch", "search_steps"):
+            value = getattr(self, name)
+            number = not isinstance(value, bool) and isinstance(value, (int, float, np.integer, np.floating))
+            if not (number and np.isfinite(value) and value >= 0):
+                raise ValueError(f"PatchFlowConfig.{name} must be a finite number >= 0, got {value!r}")
         if len(self.max_iter) != len(self.level_scales):
             raise ValueError(f"max_iter needs one entry per level ({len(self.level_scales)}), got {self.max_iter}")
         if len(self.level_max_events) != len(self.level_scales):
@@ -239,7 +244,7 @@ class PatchFlowConfig:
             raise ValueError(f"min_sharpening must be a finite number >= 0, got {self.min_sharpening}")
         if self.final_context_rings < 0 or not self.no_motion_exit_ratio >= 0:
             raise ValueError("final_context_rings and no_motion_exit_ratio must be >= 0")
-        if self.min_pixels < 0:
+        if not self.min_pixels >= 0:
             raise ValueError(f"min_pixels must be >= 0 (0: off), got {self.min_pixels}")
 
     def to_attrs(self) -> dict:

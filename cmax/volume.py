@@ -14,7 +14,7 @@ import numpy as np
 from numba import njit, prange
 
 from . import _numba_setup
-from .events import Events, EventsError
+from .events import Events, EventsError, _sensor_size
 
 __all__ = ["event_volume"]
 
@@ -153,12 +153,12 @@ def event_volume(events: Events, num_bins: int = 9, sensor_size: tuple[int, int]
     Raises:
         EventsError: zero-duration window with more than one event, bad sizes.
     """
-    if int(num_bins) < 2:
-        raise EventsError(f"num_bins must be >= 2, got {num_bins}")
+    if isinstance(num_bins, bool) or not isinstance(num_bins, (int, np.integer)) or num_bins < 2:
+        raise EventsError(f"num_bins must be an integer >= 2, got {num_bins!r}")
     size = sensor_size if sensor_size is not None else events.sensor_size
     if size is None:
         raise EventsError("sensor_size unknown: pass sensor_size=(height, width)")
-    height, width = int(size[0]), int(size[1])
+    height, width = _sensor_size(size)
     if events.sensor_size is not None and tuple(events.sensor_size) != (height, width):
         raise EventsError(f"sensor_size {(height, width)} does not match the events' {events.sensor_size}")
     n = len(events)

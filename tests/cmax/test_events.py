@@ -266,8 +266,10 @@ def test_coordinates_outside_sensor(field, value):
 
 def test_bad_sensor_size():
     x, y, t, p = _arrays()
-    with pytest.raises(EventsError, match="sensor_size"):
-        E.from_arrays(x, y, t, p, sensor_size=(0, 30))
+    for bad in ((0, 30), (60, 80, 3), (60.7, 80.2), ("a", 3), 5):  # the last three were truncated before
+        with pytest.raises(EventsError, match="sensor_size"):
+            E.from_arrays(x, y, t, p, sensor_size=bad)
+    assert E.from_arrays(x, y, t, p, sensor_size=(60.0, np.int64(80))).sensor_size == (60, 80)
 
 
 @pytest.mark.parametrize("pol", [[0, 2, 0, 2], [-1, 0, 1, 1], [1, 1, 3, 1], [0.5, 1, 1, 1]])

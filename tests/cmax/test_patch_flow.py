@@ -163,7 +163,8 @@ def test_a_window_that_is_not_the_events_is_an_error(solver, windows):
     {"model": "spline"}, {"patch_size": 0}, {"level_scales": (0.5, 1.0)}, {"level_scales": (0, 0.25, 0.5, 1)},
     {"tau_refs": ()}, {"max_iter": (10,)}, {"eps": -1.0}, {"smooth_eps": 0.0}, {"canvas_margin_px": -1},
     {"final_min_diff_px": -1.0}, {"propagation_min_diff_px": -0.5}, {"final_context_rings": -1},
-    {"no_motion_exit_ratio": -1.0}, {"tau_refs": (np.nan,)}, {"canvas_margin_px": np.nan},
+    {"no_motion_exit_ratio": -1.0}, {"tau_refs": (np.nan,)}, {"canvas_margin_px": np.nan}, {"ftol": -1.0},
+    {"min_events": -5}, {"search_steps": -3}, {"min_pixels": np.nan},
 ])
 def test_config_validation(kwargs):
     with pytest.raises(ValueError):

@@ -155,6 +155,12 @@ def test_bad_input():
         event_volume(ev, 3, (H, W), t0_s=1.0, t1_s=1.0)
     with pytest.raises(EventsError, match="window bounds must be finite"):
         event_volume(ev, 3, (H, W), t0_s=-np.inf)  # an all-zero volume before
+    with pytest.raises(EventsError, match="num_bins must be an integer >= 2"):
+        event_volume(ev, 2.7, (H, W))  # 2 bins before
+    with pytest.raises(ValueError, match="num_threads must be an integer >= 1"):
+        event_volume(ev, 3, (H, W), num_threads=2.5)
+    with pytest.raises(EventsError, match="sensor_size must be"):
+        event_volume(ev, 3, (-5, 8))
     with pytest.raises(ValueError, match="num_threads"):
         event_volume(ev, 3, (H, W), num_threads=0)
 
