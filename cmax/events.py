@@ -139,9 +139,9 @@ def check_window(events: Events, t0_s: float, t1_s: float, sensor_size: tuple[in
     if first < t0 - slack or last > t1 + slack:
         raise EventsError(f"the events span [{first!r}, {last!r}] s, outside the window [{t0!r}, {t1!r}] s: pass "
                           "the window's own events (Events.slice_time)")
-    if events.sensor_size is None:
+    if events.sensor_size is None:  # the rule events with a sensor size are held to on construction
         h, w = int(sensor_size[0]), int(sensor_size[1])
-        if events.x.min() < 0 or events.y.min() < 0 or events.x.max() > w - 1 or events.y.max() > h - 1:
+        if _off_sensor(events.x, events.y, h, w):
             raise EventsError(f"event coordinates x in [{events.x.min()}, {events.x.max()}], y in [{events.y.min()}, "
                               f"{events.y.max()}] lie outside the solver's {h}x{w} sensor")
 
@@ -185,12 +185,17 @@ def _validate(x, y, t, p, sensor_size) -> None:
             raise EventsError(f"sensor_size must be (height, width) with positive entries, got {sensor_size}")
         h, w = int(sensor_size[0]), int(sensor_size[1])
         if n:
-            # Coordinates are pixel centres: a rectified event may lie up to half a pixel outside.
-            if x.min() < -0.5 or x.max() > w - 0.5 or y.min() < -0.5 or y.max() > h - 0.5:
+            if _off_sensor(x, y, h, w):
                 raise EventsError(
                     f"coordinates outside the sensor {h}x{w} (height x width): x in [{x.min()}, {x.max()}], "
                     f"y in [{y.min()}, {y.max()}]"
                 )
+
+
+def _off_sensor(x, y, h: int, w: int) -> bool:
+    """Whether any coordinate lies off an h x w sensor. Coordinates are pixel centres: a rectified event
+    may lie up to half a pixel outside."""
+    return bool(x.min() < -0.5 or x.max() > w - 0.5 or y.min() < -0.5 or y.max() > h - 0.5)
 
 
 def _convert_polarity(p) -> np.ndarray:
@@ -257,17 +262,19 @@ def from_arrays(x, y, t, p, sensor_size: tuple[int, int] | None = None, *,
     return Events(xs, ys, ts, ps, _sensor_size(sensor_size))
 
 
-def _sensor_size(sensor_size) -> tuple[int, int] | None:
-    """``(height, width)`` as two ints, or None; anything but two positive whole numbers is an error (not
-    truncated: (60, 80, 3) or (60.7, 80.2) are mistakes)."""
+def _sensor_size(sensor_size, name: str = "sensor_size") -> tuple[int, int] | None:
+    """``(height, width)`` as two ints, or None; anything but two positive whole numbers is an
+    :class:`EventsError` naming the argument ``name`` (not truncated: (60, 80, 3) or (60.7, 80.2) are
+    mistakes). Shared by the image sizes of :mod:`cmax.volume` and :mod:`cmax.loss_kernels`."""
     if sensor_size is None:
         return None
+    bad = EventsError(f"{name} must be (height, width), two positive integers, got {sensor_size!r}")
     try:
         values = [float(v) for v in sensor_size]
     except (TypeError, ValueError):
-        raise EventsError(f"sensor_size must be (height, width), two positive integers, got {sensor_size!r}") from None
+        raise bad from None
     if len(values) != 2 or not all(np.isfinite(v) and v >= 1 and v == round(v) for v in values):
-        raise EventsError(f"sensor_size must be (height, width), two positive integers, got {sensor_size!r}")
+        raise bad
     return int(values[0]), int(values[1])
 
 

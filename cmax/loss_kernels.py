@@ -46,6 +46,7 @@ import numpy as np
 from numba import njit
 
 from . import _numba_setup  # noqa: F401  (threading layer before any kernel compiles)
+from .events import _sensor_size
 
 __all__ = [
     "NORMALIZE_MODES",
@@ -428,17 +429,6 @@ def _f64(a, name, n=None):
     return arr
 
 
-def _image_shape(shape) -> tuple[int, int]:
-    """(H, W) of an image size argument: two positive integers."""
-    try:
-        h, w = (int(d) for d in shape)
-    except (TypeError, ValueError):
-        raise ValueError(f"shape must be (height, width), two positive integers, got {shape!r}") from None
-    if h < 1 or w < 1 or (h, w) != tuple(shape):
-        raise ValueError(f"shape must be (height, width), two positive integers, got {shape!r}")
-    return h, w
-
-
 def _channel_images(image, name: str) -> np.ndarray:
     """A (C, H, W) float64 contiguous copy of a (C, H, W) or (H, W) image with C, H, W >= 1."""
     img = np.ascontiguousarray(image, dtype=np.float64)
@@ -484,7 +474,7 @@ def splat(xw, yw, shape: tuple[int, int], channel=None, weight=None, num_channel
 
     ``channel`` (int per point, default 0) picks the image; ``weight`` (default 1) scales each point.
     """
-    h, w = _image_shape(shape)
+    h, w = _sensor_size(shape, "shape")
     if isinstance(num_channels, bool) or not isinstance(num_channels, (int, np.integer)) or num_channels < 1:
         raise ValueError(f"num_channels must be an integer >= 1, got {num_channels!r}")
     xw = _f64(xw, "xw")

@@ -393,12 +393,12 @@ class _Inputs:
 
 # ------------------------------------------------------------------------------------------ flow
 
-def _readable_json(path: Path) -> bool:
+def _read_json(path: Path):
+    """The JSON document in ``path``, or None where it is missing or unreadable (nothing to keep)."""
     try:
-        json.loads(path.read_text())
+        return json.loads(path.read_text())
     except (OSError, ValueError):
-        return False
-    return True
+        return None
 
 
 def _replace_earlier(out_dir: Path, files: dict, dt: int, protocol: FlowProtocol, camera: str,
@@ -407,10 +407,7 @@ def _replace_earlier(out_dir: Path, files: dict, dt: int, protocol: FlowProtocol
     inputs; returns the figures the earlier one lists (removed once the new one is written, where it did not
     draw them again)."""
     prior = out_dir / "metrics.json"
-    try:
-        old = json.loads(prior.read_text()) if prior.is_file() else None
-    except (OSError, ValueError):
-        old = None  # unreadable: nothing to keep
+    old = _read_json(prior)
     if not isinstance(old, dict):
         return []
     diffs = [k for k in ("data", "gt", "pred") if (old.get("files") or {}).get(k) != files[k]]
@@ -491,11 +488,8 @@ class _Parts:
         self.records: dict[int, dict] = {}
         manifest = json.loads(json.dumps(_clean(manifest)))
         mpath = self.dir / "manifest.json"
-        if resume and mpath.is_file():
-            try:
-                old = json.loads(mpath.read_text())
-            except (OSError, json.JSONDecodeError):
-                old = None
+        if resume:
+            old = _read_json(mpath)
             if old is not None and old != manifest:
                 diff = sorted(k for k in set(old) | set(manifest) if old.get(k) != manifest.get(k))
                 raise EvaluationError(f"{out_dir}: cannot resume: the earlier evaluation there used "
@@ -837,7 +831,7 @@ def evaluate_flow(data_path, gt_path, pred_path, dt: int, protocol: str | FlowPr
                     "protocol": protocol.to_dict(), "sequence": sequence, "outdoor": outdoor,
                     "section": sec_info, "time_tol_s": time_tol_s}
         # a resume checks its inputs against the parts' manifest; without parts to resume, as a new run
-        resuming = resume and _readable_json(out_dir / PARTS_DIR / "manifest.json")
+        resuming = resume and _read_json(out_dir / PARTS_DIR / "manifest.json") is not None
         old_figures = [] if resuming else _replace_earlier(
             out_dir, {k: str(getattr(inp, f"{k}_path").resolve()) for k in ("data", "gt", "pred")}, dt, protocol,
             camera, overwrite)

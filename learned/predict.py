@@ -26,7 +26,6 @@ inference time; ``num_events`` the events of the window itself; extras ``input_t
 
 from __future__ import annotations
 
-import hashlib
 import os
 import time
 from pathlib import Path
@@ -38,7 +37,7 @@ from cmax.driver import DriverError, run_records
 from cmax.mvsec import MvsecData
 from cmax.result_file import WindowRecord
 
-from .train import load_checkpoint, model_from_checkpoint
+from .train import file_sha256, load_checkpoint, model_from_checkpoint
 from .volume import event_volume
 
 __all__ = ["predict"]
@@ -75,16 +74,6 @@ def network_record(t0_s: float, t1_s: float, e0: int, e1: int, flow: np.ndarray,
     return WindowRecord(t0_s=t0_s, t1_s=t1_s, flow_px_per_s=flow, loss_before=np.nan, loss_after=np.nan,
                         seconds=time.perf_counter() - start, iterations=0, num_events=e1 - e0, status=status,
                         event_i0=e0, event_i1=e1, extras=extras)
-
-
-def file_sha256(path: str | os.PathLike) -> str:
-    """Hex SHA-256 of a file's bytes (a checkpoint's identity in the result's attributes, so that a resume
-    with another checkpoint of the same path and step is refused)."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def write_network_result(record_of, windows, out: Path, sensor_size, attrs: dict, specs: dict, resume: bool,

@@ -438,7 +438,9 @@ def resolve_paths(value):
     return str(Path(value).resolve())
 
 
-def _sha256(path: Path) -> str:
+def file_sha256(path: str | os.PathLike) -> str:
+    """Hex SHA-256 of a file's bytes (a checkpoint's identity in a result's attributes; a calibration's in
+    :func:`path_fingerprint`)."""
     digest = hashlib.sha256()
     with open(path, "rb") as fh:
         for block in iter(lambda: fh.read(1 << 20), b""):
@@ -460,7 +462,7 @@ def path_fingerprint(key: str, value) -> list | None:
             camchain = find_camchain(value)
         except (ValueError, OSError):
             return None
-        return [[f.name, _sha256(f)] for f in [camchain, *sorted(camchain.parent.glob("*_map.txt"))]]
+        return [[f.name, file_sha256(f)] for f in [camchain, *sorted(camchain.parent.glob("*_map.txt"))]]
     files = list(value) if isinstance(value, (list, tuple)) else [value]
     if not all(Path(f).is_file() for f in files):
         return None
