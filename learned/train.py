@@ -81,7 +81,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Sampler
+from torch.utils.data import DataLoader, Dataset, Sampler
 from tqdm import tqdm
 
 from cmax.atomic import atomic_path, write_text_atomic
@@ -403,20 +403,53 @@ def model_from_checkpoint(ckpt: dict, path: str | os.PathLike = "checkpoint", bu
     return model
 
 
-class _EpochSampler(Sampler):
-    """Indices of one epoch in the order ``default_rng([seed, epoch]).permutation(n)``, from ``skip`` on;
-    with ``world`` processes, process ``rank`` takes every ``world``-th of them (from its own offset), so
-    the processes' batches of one step together are the single-process batch of ``world`` times the
-    size."""
+class _RunBatches(Sampler):
+    """The batches of a run from ``(epoch, position)`` on, ``steps`` of them, epoch after epoch, as lists
+    of ``(epoch, index)`` keys (:class:`_AtEpoch`): one loader serves the whole run, so DataLoader workers
+    start once, not once per epoch. Epoch ``e``'s order is ``default_rng([seed, e]).permutation(n)``;
+    with ``world`` processes, process ``rank`` takes every ``world``-th index of it (from its own offset),
+    so the processes' batches of one step together are the single-process batch of ``world`` times the
+    size; every process takes ``batches_per_epoch`` batches of an epoch (the same count on each)."""
 
-    def __init__(self, n: int, seed: int, epoch: int, skip: int = 0, rank: int = 0, world: int = 1) -> None:
-        self.order = np.random.default_rng([seed, epoch]).permutation(n)[skip:][rank::world]
+    def __init__(self, n: int, seed: int, epoch: int, position: int, steps: int, batch_size: int,
+                 batches_per_epoch: int, rank: int = 0, world: int = 1) -> None:
+        self.n, self.seed, self.epoch, self.position, self.steps = n, seed, epoch, position, steps
+        self.batch_size, self.batches_per_epoch, self.rank, self.world = batch_size, batches_per_epoch, rank, world
+
+    def batch(self, epoch: int, position: int) -> list[int]:
+        """The sample indices of batch ``position`` of ``epoch`` (this process's share)."""
+        order = np.random.default_rng([self.seed, epoch]).permutation(self.n)[self.rank::self.world]
+        return [int(i) for i in order[position * self.batch_size:(position + 1) * self.batch_size]]
 
     def __iter__(self):
-        return iter(int(i) for i in self.order)
+        epoch, position, left = self.epoch, self.position, self.steps
+        while left > 0:
+            order = np.random.default_rng([self.seed, epoch]).permutation(self.n)[self.rank::self.world]
+            for b in range(position, self.batches_per_epoch):
+                if left <= 0:
+                    return
+                yield [(epoch, int(i)) for i in order[b * self.batch_size:(b + 1) * self.batch_size]]
+                left -= 1
+            epoch, position = epoch + 1, 0
 
     def __len__(self) -> int:
-        return len(self.order)
+        return max(int(self.steps), 0)
+
+
+class _AtEpoch(Dataset):
+    """``dataset`` indexed by ``(epoch, index)``: the sample ``index`` with ``epoch``'s draws (set in the
+    process that loads it, a worker's copy included)."""
+
+    def __init__(self, dataset) -> None:
+        self.dataset = dataset
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, key):
+        epoch, index = key
+        self.dataset.set_epoch(epoch)
+        return self.dataset[index]
 
 
 def _rng_states() -> dict:
@@ -819,64 +852,57 @@ def _run_training(config, run_dir: Path, ckpt: dict | None, model: torch.nn.Modu
     previous = signal.signal(signal.SIGINT, ask_to_stop) if main_thread else None
     try:
         model.train()
-        while step < config.steps:
-            if position >= batches_per_epoch:
+        batches = _RunBatches(len(dataset), config.seed, epoch, position, config.steps - step, config.batch_size,
+                              batches_per_epoch, rank, world)
+        loader = DataLoader(_AtEpoch(dataset), batch_sampler=batches, collate_fn=collate_fn,
+                            num_workers=config.num_workers,
+                            worker_init_fn=_ignore_sigint if config.num_workers > 0 else None,
+                            generator=torch.Generator().manual_seed(config.seed * 1_000_003 + epoch))
+        dataset.set_epoch(epoch)
+        for batch in loader:
+            if position >= batches_per_epoch:  # the sampler's next epoch
                 epoch, position = epoch + 1, 0
                 scheduler.step()
-            dataset.set_epoch(epoch)
-            first = position
-            sampler = _EpochSampler(len(dataset), config.seed, epoch, first * config.batch_size * world, rank,
-                                    world)
-            loader = DataLoader(dataset, batch_size=config.batch_size, sampler=sampler, drop_last=True,
-                                collate_fn=collate_fn, num_workers=config.num_workers,
-                                worker_init_fn=_ignore_sigint if config.num_workers > 0 else None,
-                                generator=torch.Generator().manual_seed(config.seed * 1_000_003 + epoch))
-            for batch in loader:
-                if step >= config.steps:
-                    break
-                t0 = time.perf_counter()
-                terms = step_terms(batch)
-                loss = terms["loss"]
-                if not bool(torch.isfinite(loss)):
-                    b0 = (position - first) * config.batch_size
-                    samples = sampler.order[b0:b0 + config.batch_size].tolist()
-                    raise TrainingError(f"step {step + 1}: the loss is {float(loss.detach())} (non-finite) on the "
-                                        f"batch of epoch {epoch}, samples {samples}; "
-                                        f"stopped, the last good checkpoint is kept ({_last_good(ckpt_path)})")
-                optimiser.zero_grad(set_to_none=True)
-                loss.backward()
-                bad = [n for n, p in model.named_parameters() if p.grad is not None and
-                       not bool(torch.isfinite(p.grad).all())]
-                if bad:
-                    raise TrainingError(f"step {step + 1}: non-finite gradient in {bad[:3]}; stopped, the last good "
-                                        f"checkpoint is kept ({_last_good(ckpt_path)})")
-                optimiser.step()
-                step += 1
-                position += 1
-                value = float(loss.detach())
-                losses.append(value)
-                if loss_keys is None:
-                    loss_keys = [k for k in terms if k != "loss"]
-                    writer.writerow(["step", "epoch", "lr", "loss", *loss_keys, "seconds"])
-                writer.writerow([step, epoch, repr(optimiser.param_groups[0]["lr"]), repr(value),
-                                 *(repr(float(terms[k].detach())) for k in loss_keys),
-                                 f"{time.perf_counter() - t0:.4f}"])
-                fh.flush()
-                if board is not None:
-                    board.add_scalar("loss", value, step)
-                    board.add_scalar("lr", optimiser.param_groups[0]["lr"], step)
-                    for k in loss_keys:
-                        board.add_scalar(k, float(terms[k].detach()), step)
-                bar.update(1)
-                bar.set_postfix(loss=f"{value:.4g}", epoch=epoch)
-                if interrupt["asked"]:
-                    _save_checkpoint(ckpt_path, state())
-                    raise KeyboardInterrupt
-                if step % config.checkpoint_every == 0:
-                    checkpoint()
-            else:
-                continue  # the epoch ran out: the next one starts at the top of the while loop
-            break
+                dataset.set_epoch(epoch)
+            t0 = time.perf_counter()
+            terms = step_terms(batch)
+            loss = terms["loss"]
+            if not bool(torch.isfinite(loss)):
+                samples = batches.batch(epoch, position)
+                raise TrainingError(f"step {step + 1}: the loss is {float(loss.detach())} (non-finite) on the "
+                                    f"batch of epoch {epoch}, samples {samples}; "
+                                    f"stopped, the last good checkpoint is kept ({_last_good(ckpt_path)})")
+            optimiser.zero_grad(set_to_none=True)
+            loss.backward()
+            bad = [n for n, p in model.named_parameters() if p.grad is not None and
+                   not bool(torch.isfinite(p.grad).all())]
+            if bad:
+                raise TrainingError(f"step {step + 1}: non-finite gradient in {bad[:3]}; stopped, the last good "
+                                    f"checkpoint is kept ({_last_good(ckpt_path)})")
+            optimiser.step()
+            step += 1
+            position += 1
+            value = float(loss.detach())
+            losses.append(value)
+            if loss_keys is None:
+                loss_keys = [k for k in terms if k != "loss"]
+                writer.writerow(["step", "epoch", "lr", "loss", *loss_keys, "seconds"])
+            writer.writerow([step, epoch, repr(optimiser.param_groups[0]["lr"]), repr(value),
+                             *(repr(float(terms[k].detach())) for k in loss_keys),
+                             f"{time.perf_counter() - t0:.4f}"])
+            fh.flush()
+            if board is not None:
+                board.add_scalar("loss", value, step)
+                board.add_scalar("lr", optimiser.param_groups[0]["lr"], step)
+                for k in loss_keys:
+                    board.add_scalar(k, float(terms[k].detach()), step)
+            bar.update(1)
+            bar.set_postfix(loss=f"{value:.4g}", epoch=epoch)
+            if interrupt["asked"]:
+                _save_checkpoint(ckpt_path, state())
+                raise KeyboardInterrupt
+            if step % config.checkpoint_every == 0:
+                checkpoint()
         checkpoint()
     finally:
         if main_thread:

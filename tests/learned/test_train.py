@@ -8,6 +8,7 @@ import os
 import shutil
 import signal
 
+import numpy as np
 import pytest
 import torch
 
@@ -314,6 +315,56 @@ def test_dataloader_workers_and_progress_bar_give_the_same_run(straight, sim_fil
     assert "train" in capsys.readouterr().err  # the tqdm bar
 
 
+class _PidSamples:
+    """A toy dataset: each sample is (index, epoch, pid of the process that loaded it)."""
+
+    def __init__(self, n):
+        self.n, self.epoch = n, 0
+
+    def set_epoch(self, epoch):
+        self.epoch = epoch
+
+    def __len__(self):
+        return self.n
+
+    def __getitem__(self, i):
+        return i, self.epoch, os.getpid()
+
+
+def test_one_loader_serves_every_epoch_with_each_epochs_draws(tmp_path):
+    # 10 samples in batches of 2: 5 batches an epoch, 12 steps run into a third epoch; two workers load them
+    seen = []
+    model = torch.nn.Linear(1, 1)
+
+    def step_terms(batch):
+        seen.extend(batch)
+        return {"loss": (model.weight ** 2).sum()}
+
+    cfg = dataclasses.replace(CFG, steps=12, checkpoint_every=12, num_workers=2)
+    train_mod.run_training(cfg, tmp_path, None, model, _PidSamples(10), list, step_terms, "toy", {}, progress=False)
+    assert len(seen) == 24
+    assert len({pid for _, _, pid in seen}) == 2 and os.getpid() not in {pid for _, _, pid in seen}  # started once
+    for e in range(3):
+        got = [i for i, epoch, _ in seen if epoch == e]
+        order = np.random.default_rng([CFG.seed, e]).permutation(10).tolist()
+        assert got == order[:len(got)] and len(got) == (10 if e < 2 else 4)
+    with open(tmp_path / "metrics.csv", newline="") as fh:
+        assert [r[1] for r in csv.reader(fh)][1:] == ["0"] * 5 + ["1"] * 5 + ["2"] * 2
+
+
+def test_every_process_takes_the_same_batches_per_epoch():
+    # 11 samples, 2 processes, batches of 2: rank 0's share holds 6 samples, but both take 2 batches an epoch
+    runs = [list(train_mod._RunBatches(11, 5, 0, 0, 4, 2, 11 // 4, rank, 2)) for rank in (0, 1)]
+    order = np.random.default_rng([5, 0]).permutation(11)
+    for rank, batches in enumerate(runs):
+        assert [b[0][0] for b in batches] == [0, 0, 1, 1]
+        assert [i for _, i in batches[0] + batches[1]] == order[rank::2][:4].tolist()
+    both = {i for b in runs[0][:2] + runs[1][:2] for _, i in b}
+    assert both == set(order[:8].tolist())  # one step's batches together: the single-process batch of 4
+    # a resume mid-epoch (position 1) continues with the same batches
+    assert list(train_mod._RunBatches(11, 5, 0, 1, 3, 2, 2, 0, 2)) == runs[0][1:]
+
+
 def test_teacher_term_schedule_resume_and_config(sim_file, tmp_path):
     from learned.train import teacher_weight_at
     from scripts.cli import main
@@ -356,8 +407,6 @@ def test_export_checkpoint_predicts_the_same(straight, sim_file, tmp_path):
     assert slim.stat().st_size < 0.6 * (run / "checkpoint.pt").stat().st_size
     a = predict(run / "checkpoint.pt", sim_file, 1, tmp_path / "a.h5", progress=False)
     b = predict(slim, sim_file, 1, tmp_path / "b.h5", progress=False)
-    import numpy as np
-
     from cmax.result_file import read_result
 
     np.testing.assert_array_equal(read_result(a).flow_px_per_s, read_result(b).flow_px_per_s)
