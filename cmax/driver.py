@@ -462,7 +462,9 @@ def _open_parts(out: Path, windows: list[Window], sensor_size, attrs: dict, resu
             if old != manifest:
                 raise DriverError(f"{parts} holds parts made with other windows or settings (differences: "
                                   f"{_mismatch(old, manifest)}); use overwrite (`{command} --overwrite`)")
-    if not parts.exists():
+    fresh = not parts.exists()
+    if fresh:
+        _check_space(parts, len(windows), sensor_size)
         parts.mkdir(parents=True)
         write_text_atomic(manifest_path, json.dumps(manifest))
 
@@ -477,7 +479,26 @@ def _open_parts(out: Path, windows: list[Window], sensor_size, attrs: dict, resu
                 warnings.warn(f"{path}: unreadable or for another window; computing window {k} again",
                               stacklevel=3)
                 path.unlink()
+    if not fresh:
+        _check_space(parts, len(windows) - len(done_ks), sensor_size)
     return parts, done_ks
+
+
+def _check_space(parts: Path, n: int, sensor_size) -> None:
+    """Refuse a run whose ``n`` part files (each with at least the window's float32 dense flow) cannot fit
+    on the disk of ``parts``: found before the first window, not when the disk is full."""
+    where = parts
+    while not where.exists() and where != where.parent:
+        where = where.parent
+    try:
+        free = shutil.disk_usage(where).free
+    except OSError:
+        return  # no figure to check against: the writes themselves will tell
+    need = n * 2 * int(sensor_size[0]) * int(sensor_size[1]) * 4
+    if need > free:
+        raise DriverError(f"{n} windows need at least {need / 1e9:.3g} GB of part files in {parts} (a "
+                          f"{sensor_size[0]} x {sensor_size[1]} dense flow each), but its disk has "
+                          f"{free / 1e9:.3g} GB free; use fewer or longer windows, or free space")
 
 
 def _finish(out: Path, parts: Path, windows: list[Window], sensor_size, attrs: dict, keep_parts: bool,

@@ -22,6 +22,7 @@ __all__ = [
     "Events",
     "EventValuesError",
     "EventsError",
+    "MAX_WINDOWS",
     "check_window",
     "from_arrays",
     "from_mvsec",
@@ -29,6 +30,11 @@ __all__ = [
     "load_npz",
     "normalised_time",
 ]
+
+
+#: The most windows :meth:`Events.windows_by_time` makes (a shorter window is refused, not left to fill
+#: the memory with window bounds).
+MAX_WINDOWS = 10_000_000
 
 
 class EventsError(ValueError):
@@ -113,7 +119,14 @@ class Events:
             return []
         start = float(self.t[0])
         last = float(self.t[-1])
-        count = max(int(np.floor((last - start) / window_s)) + 1, 1)
+        if not start + window_s > start:
+            raise EventsError(f"window length {window_s:.6g} s is below the resolution of the events' times "
+                              f"(about {np.spacing(start):.3g} s at t = {start} s)")
+        span = (last - start) / window_s
+        if span >= MAX_WINDOWS:
+            raise EventsError(f"window length {window_s:.6g} s makes {span:.3g} windows of the events' {last - start:.6g} "
+                              f"s (at most {MAX_WINDOWS:,}); use a longer window")
+        count = max(int(np.floor(span)) + 1, 1)
         # the quotient above is rounded: make the last window [start + (count-1) w, start + count w)
         # really hold the last event (half open), so no event is dropped and none ends up empty
         while start + count * window_s <= last:

@@ -186,6 +186,11 @@ def test_windows_by_time():
     for bad in (0.0, -1.0, np.inf, np.nan):
         with pytest.raises(EventsError, match="positive"):
             ev.windows_by_time(bad)
+    with pytest.raises(EventsError, match="makes 4.9e[+]07 windows of the events. 0.49 s .at most 10,000,000."):
+        ev.windows_by_time(1e-8)  # 0.49 s of events
+    late = E.from_arrays(np.zeros(2), np.zeros(2), np.array([1e6, 1e6 + 1.0]), np.ones(2))
+    with pytest.raises(EventsError, match="below the resolution of the events' times"):
+        late.windows_by_time(1e-12)  # 1e6 + 1e-12 == 1e6 in float64
 
 
 @pytest.mark.parametrize("seed", range(6))
