@@ -124,8 +124,8 @@ class Events:
                               f"(about {np.spacing(start):.3g} s at t = {start} s)")
         span = (last - start) / window_s
         if span >= MAX_WINDOWS:
-            raise EventsError(f"window length {window_s:.6g} s makes {span:.3g} windows of the events' {last - start:.6g} "
-                              f"s (at most {MAX_WINDOWS:,}); use a longer window")
+            raise EventsError(f"window length {window_s:.6g} s makes {span:.3g} windows of the events' "
+                              f"{last - start:.6g} s (at most {MAX_WINDOWS:,}); use a longer window")
         count = max(int(np.floor(span)) + 1, 1)
         # the quotient above is rounded: make the last window [start + (count-1) w, start + count w)
         # really hold the last event (half open), so no event is dropped and none ends up empty

@@ -420,12 +420,15 @@ def _sample_kernel(image, xw, yw, channel, height, width):
     return out
 
 
-def _f64(a, name, n=None):
+def _f64(a, name, n=None, finite=False):
     arr = np.ascontiguousarray(a, dtype=np.float64)
     if arr.ndim != 1:
         raise ValueError(f"{name} must be 1-D, got shape {arr.shape}")
     if n is not None and arr.shape[0] != n:
         raise ValueError(f"{name} has {arr.shape[0]} entries, expected {n}")
+    if finite and not np.all(np.isfinite(arr)):
+        bad = np.flatnonzero(~np.isfinite(arr))
+        raise ValueError(f"{name} holds NaN/inf ({bad.size} of {arr.shape[0]} entries, the first at index {bad[0]})")
     return arr
 
 
@@ -477,11 +480,11 @@ def splat(xw, yw, shape: tuple[int, int], channel=None, weight=None, num_channel
     h, w = _sensor_size(shape, "shape")
     if isinstance(num_channels, bool) or not isinstance(num_channels, (int, np.integer)) or num_channels < 1:
         raise ValueError(f"num_channels must be an integer >= 1, got {num_channels!r}")
-    xw = _f64(xw, "xw")
+    xw = _f64(xw, "xw", finite=True)
     n = xw.shape[0]
-    yw = _f64(yw, "yw", n)
+    yw = _f64(yw, "yw", n, finite=True)
     ch = np.zeros(n, np.int64) if channel is None else _channels(channel, n, "channel", num_channels)
-    wt = np.ones(n) if weight is None else _f64(weight, "weight", n)
+    wt = np.ones(n) if weight is None else _f64(weight, "weight", n, finite=True)
     return _splat_kernel(xw, yw, ch, wt, int(num_channels), h, w)
 
 
@@ -491,9 +494,9 @@ def sample(image: np.ndarray, xw, yw, channel=None) -> np.ndarray:
     ``sum_q k_b(q_x - xw) k_b(q_y - yw) image[channel, q]`` per point, float64 (N,).
     """
     img = _channel_images(image, "image")
-    xw = _f64(xw, "xw")
+    xw = _f64(xw, "xw", finite=True)
     n = xw.shape[0]
-    yw = _f64(yw, "yw", n)
+    yw = _f64(yw, "yw", n, finite=True)
     ch = np.zeros(n, np.int64) if channel is None else _channels(channel, n, "channel", img.shape[0])
     return _sample_kernel(img, xw, yw, ch, int(img.shape[1]), int(img.shape[2]))
 
@@ -501,11 +504,11 @@ def sample(image: np.ndarray, xw, yw, channel=None) -> np.ndarray:
 def splat_vjp(xw, yw, grad_image: np.ndarray, channel=None, weight=None):
     """Vector-Jacobian product of :func:`splat`: given dL/dImage (C, H, W), return (dL/dxw, dL/dyw)."""
     g = _channel_images(grad_image, "grad_image")
-    xw = _f64(xw, "xw")
+    xw = _f64(xw, "xw", finite=True)
     n = xw.shape[0]
-    yw = _f64(yw, "yw", n)
+    yw = _f64(yw, "yw", n, finite=True)
     ch = np.zeros(n, np.int64) if channel is None else _channels(channel, n, "channel", g.shape[0])
-    wt = np.ones(n) if weight is None else _f64(weight, "weight", n)
+    wt = np.ones(n) if weight is None else _f64(weight, "weight", n, finite=True)
     return _splat_vjp_kernel(xw, yw, ch, wt, g, int(g.shape[1]), int(g.shape[2]))
 
 

@@ -331,7 +331,12 @@ def _check_inputs(x, y, tau, pol, u, v, offsets, height, width, tau_refs, eps):
 def _as_offsets(offsets, n: int, device) -> Tensor:
     if offsets is None:
         return torch.tensor([0, n], dtype=torch.int64, device=device)
-    return torch.as_tensor(offsets, dtype=torch.int64, device=device).reshape(-1)
+    given = torch.as_tensor(offsets, device=device).reshape(-1)
+    if given.is_floating_point() or given.is_complex():
+        whole = torch.isfinite(given) & (given == torch.round(given)) if given.is_floating_point() else None
+        if whole is None or not bool(whole.all()):
+            raise ValueError(f"offsets must be whole numbers of events, got {given.tolist()}")
+    return given.to(torch.int64)
 
 
 def batched_timestamp_loss_op(x: Tensor, y: Tensor, tau: Tensor, pol: Tensor, u: Tensor, v: Tensor,

@@ -128,6 +128,15 @@ def test_splat_bad_input():
             sample(bad, [1.0], [1.0])
         with pytest.raises(ValueError, match="must be \\(C, H, W\\) or \\(H, W\\)"):
             splat_vjp([1.0], [1.0], bad)
+    # NaN / inf points were dropped without a word (a NaN flow upstream went unnoticed)
+    with pytest.raises(ValueError, match=r"xw holds NaN/inf \(1 of 3 entries, the first at index 1\)"):
+        splat([1.0, np.nan, 2.0], [1.0, 1.0, 1.0], (H, W))
+    with pytest.raises(ValueError, match="yw holds NaN/inf"):
+        sample(np.ones((H, W)), [1.0], [np.inf])
+    with pytest.raises(ValueError, match="weight holds NaN/inf"):
+        splat([1.0], [1.0], (H, W), weight=[np.nan])
+    with pytest.raises(ValueError, match="xw holds NaN/inf"):
+        splat_vjp([-np.inf], [1.0], np.ones((H, W)))
 
 
 # ---------------------------------------------------------------- timestamp images and loss values

@@ -249,6 +249,12 @@ def test_bad_input():
         batched_timestamp_loss_op(x, y, tau, pol, u, v, [0, 6, 4, 10], H, W)
     with pytest.raises(ValueError, match="offsets must rise"):
         batched_timestamp_loss_op(x, y, tau, pol, u, v, [0, 9], H, W)
+    with pytest.raises(ValueError, match="offsets must be whole numbers of events"):
+        batched_timestamp_loss_op(x, y, tau, pol, u, v, [0, 4.5, 10], H, W)  # was truncated to 4
+    with pytest.raises(ValueError, match="offsets must be whole numbers of events"):
+        batched_timestamp_loss_op(x, y, tau, pol, u, v, torch.tensor([0.0, float("nan"), 10.0]), H, W)
+    whole = batched_timestamp_loss_op(x, y, tau, pol, u, v, torch.tensor([0.0, 4.0, 10.0]), H, W)
+    assert torch.equal(whole, batched_timestamp_loss_op(x, y, tau, pol, u, v, [0, 4, 10], H, W))
     with pytest.raises(ValueError, match="reduction"):
         NumbaTimestampLoss(H, W, reduction="max")
     with pytest.raises(ValueError, match="image size"):
