@@ -50,6 +50,7 @@ from __future__ import annotations
 import argparse
 import ast
 import dataclasses
+import errno
 import math
 import os
 import sys
@@ -1169,6 +1170,10 @@ _INTERRUPTED = {
 }
 
 
+#: the errnos of a full disk (or quota)
+_DISK_FULL = {errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC)}
+
+
 def _interrupted(args) -> str:
     """What the interrupted command left (:data:`_INTERRUPTED`; a run stopped before its first checkpoint
     has none to resume)."""
@@ -1204,6 +1209,8 @@ def main(argv: list[str] | None = None) -> int:
         return 141  # 128 + SIGPIPE, the shell's status for a process killed by a broken pipe
     except (CliError, *_INPUT_ERRORS) as exc:
         message = " ".join(str(exc).split()) or type(exc).__name__
+        if isinstance(exc, OSError) and exc.errno in _DISK_FULL:
+            message += f" (the disk is full); {_interrupted(args)}, once there is room"
         print(f"cmax: error: {message}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -332,6 +332,31 @@ def test_smoke_real_davis346_sample(tmp_path, capsys):
     assert np.all(np.isfinite(r.flow_px_per_s))
 
 
+def test_a_full_disk_says_what_was_kept(tmp_path, capsys, monkeypatch):
+    import errno
+
+    import cmax.driver
+
+    with np.load(ROOT / "tests" / "data" / "davis346_sample.npz") as d:
+        sliced = {k: d[k][:3000] for k in "txyp"}
+    npz = tmp_path / "davis_slice.npz"
+    np.savez(npz, sensor_size=np.array([260, 346]), **sliced)
+    written = []
+
+    def write_part(parts, k, record, real=cmax.driver._write_part):
+        if written:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        written.append(k)
+        real(parts, k, record)
+
+    monkeypatch.setattr(cmax.driver, "_write_part", write_part)
+    rc, _, err = _run(capsys, npz, "--out", tmp_path / "r.h5", "--window-ms", 30)
+    assert rc == 2
+    assert ("cmax: error: [Errno 28] No space left on device (the disk is full); finished windows are kept, run "
+            "again with --resume to continue, once there is room") in err
+    assert [p.name for p in (tmp_path / "r.h5.parts").glob("*.npz")] == ["0000000.npz"]
+
+
 def test_real_recording_every_window_with_min_window_events(tmp_path, capsys):
     """The bundled recording, every 30 ms window solved on the 2,000 events centred on it (the demo's
     settings): on each window's own events the flow lowers the loss and sharpens the image of warped
