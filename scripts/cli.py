@@ -43,6 +43,8 @@ MVSEC layout (:func:`eval.simulator.simulate`); ``cmax simulate --list`` lists t
 ``cmax train --data FILE [FILE ...] --out RUN_DIR [--config cfg.toml] [--resume] [--steps N]`` trains the
 flow network (:func:`learned.train.train`); ``cmax predict --checkpoint C --data D --dt 1|4 --out
 RESULT.h5`` writes its flow as a result file (:func:`learned.predict.predict`) for ``cmax evaluate``.
+
+``cmax info PATH [PATH ...] [--json]`` says what a file or folder of the toolkit holds (:mod:`scripts.info`).
 """
 
 from __future__ import annotations
@@ -1126,6 +1128,29 @@ def _run_trajectory(args) -> int:
 
 # -- the command table ------------------------------------------------------------------------------------
 
+# -- info -----------------------------------------------------------------------------------------------
+
+def _add_info(p: argparse.ArgumentParser) -> None:
+    p.add_argument("paths", nargs="+", metavar="PATH",
+                   help="event file (.npz), MVSEC data or ground-truth file, result file, checkpoint (.pt), "
+                        "calibration folder or camchain yaml, evaluation folder, training run folder")
+    p.add_argument("--json", action="store_true", help="print one JSON object per path instead")
+
+
+def _run_info(args) -> int:
+    import json
+
+    from scripts.info import describe, format_info, jsonable
+
+    for path in args.paths:
+        try:
+            facts = describe(path)
+        except (ValueError, KeyError) as exc:  # InfoError, and the readers' errors naming the file
+            raise CliError(str(exc)) from exc
+        print(json.dumps(jsonable(facts)) if args.json else "\n".join(format_info(facts)), flush=True)
+    return 0
+
+
 COMMANDS = [
     ("demo", "the main job: CMax solvers and the network side by side on simulated sequences (or --mvsec DIR)",
      _add_demo, _run_demo),
@@ -1142,6 +1167,8 @@ COMMANDS = [
      _add_baseline, _run_baseline),
     ("trajectory", "trajectories from concatenated window poses (GT and egomotion results) in one figure",
      _add_trajectory, _run_trajectory),
+    ("info", "what a file or folder of this toolkit holds (events, MVSEC data / GT, results, checkpoints, ...)",
+     _add_info, _run_info),
 ]
 """``(name, one-line help, add_arguments(parser), run(args) -> exit status)`` of each subcommand."""
 

@@ -1,0 +1,298 @@
+"""``cmax info PATH [PATH ...]``: what a file of this toolkit holds, without opening it in Python.
+
+Recognised: event files (``.npz`` with t, x, y, p), MVSEC data files (``davis/<camera>/events``), MVSEC
+ground-truth files (``davis/left/`` depth, flow, pose), result files (``cmax solve`` / ``predict`` /
+``baseline``), checkpoints (``cmax train``, either network), calibration folders (a ``camchain*.yaml``),
+evaluation folders (``metrics.json``) and training runs (``checkpoint.pt``). :func:`describe` returns the
+facts as a JSON-able dict, :func:`format_info` as lines for a person.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+__all__ = ["InfoError", "describe", "format_info", "jsonable"]
+
+
+class InfoError(ValueError):
+    """A path that is none of the kinds :func:`describe` knows (the message says what it looked for)."""
+
+
+def jsonable(facts):
+    """``facts`` as strict JSON values: NaN and inf become None (``json.dumps`` would write ``NaN``)."""
+    from cmax.result_file import to_jsonable
+
+    def clean(v):
+        if isinstance(v, dict):
+            return {k: clean(x) for k, x in v.items()}
+        if isinstance(v, list):
+            return [clean(x) for x in v]
+        return None if isinstance(v, float) and not np.isfinite(v) else v
+
+    return clean(to_jsonable(facts))
+
+
+def _span(ts) -> dict:
+    ts = np.asarray(ts, dtype=np.float64)
+    if ts.size == 0:
+        return {"count": 0}
+    return {"count": int(ts.size), "first_s": float(ts[0]), "last_s": float(ts[-1])}
+
+
+def _events_npz(path: Path) -> dict:
+    from cmax.events import load_npz
+
+    ev = load_npz(path)
+    n = len(ev)
+    out = {"kind": "events", "events": n, "sensor_size": None if ev.sensor_size is None else list(ev.sensor_size)}
+    if n:
+        out.update(first_s=float(ev.t[0]), last_s=float(ev.t[-1]), positive_fraction=float(np.mean(ev.p > 0)),
+                   max_x=float(ev.x.max()), max_y=float(ev.y.max()))
+    return out
+
+
+def _mvsec_data(path: Path, f: h5py.File) -> dict:
+    cams = {}
+    for cam in ("left", "right"):
+        group = f.get(f"davis/{cam}")
+        if not isinstance(group, h5py.Group) or not isinstance(group.get("events"), h5py.Dataset):
+            continue
+        ev = group["events"]
+        entry = {"events": int(ev.shape[0])}
+        if ev.shape[0]:
+            entry.update(first_s=float(ev[0, 2]), last_s=float(ev[-1, 2]))
+        if isinstance(group.get("image_raw"), h5py.Dataset):
+            entry["sensor_size"] = [int(v) for v in group["image_raw"].shape[1:3]]
+        if isinstance(group.get("image_raw_ts"), h5py.Dataset):
+            entry["grayscale_frames"] = int(group["image_raw_ts"].shape[0])
+        entry["imu"] = isinstance(group.get("imu"), h5py.Dataset)
+        cams[cam] = entry
+    return {"kind": "mvsec_data", "cameras": cams}
+
+
+_GT_KEYS = (("depth_image_rect", "depth_image_rect_ts"), ("depth_image_raw", "depth_image_raw_ts"),
+            ("flow_dist", "flow_dist_ts"), ("pose", "pose_ts"), ("odometry", "odometry_ts"))
+
+
+def _mvsec_gt(path: Path, f: h5py.File) -> dict:
+    group = f["davis/left"]
+    keys = {}
+    for key, ts_key in _GT_KEYS:
+        if isinstance(group.get(key), h5py.Dataset):
+            entry = {"shape": [int(v) for v in group[key].shape]}
+            if isinstance(group.get(ts_key), h5py.Dataset):
+                entry.update(_span(group[ts_key][...]))
+            keys[key] = entry
+    return {"kind": "mvsec_gt", "keys": keys}
+
+
+def _result(path: Path) -> dict:
+    from cmax.result_file import read_result, summarize
+
+    r = read_result(path, load_flow=False)
+    s = summarize(r)
+    out = {"kind": "result", "method": r.attrs.get("method"), "windows": len(r),
+           "sensor_size": list(r.sensor_size), "ok": s["ok"], "flagged": s["status_counts"],
+           "mean_loss_reduction": s["mean_loss_reduction"], "mean_seconds": s["mean_seconds"],
+           "extras": {k: list(np.shape(v)) for k, v in r.extras.items()},
+           "settings": sorted(r.attrs)}
+    if len(r):
+        out.update(first_s=float(r.t0_s[0]), last_s=float(r.t1_s[-1]))
+    for key in ("linear_velocity_unit", "inverse_depth_unit", "checkpoint"):
+        if key in r.attrs:
+            out[key] = r.attrs[key]
+    return out
+
+
+def _checkpoint(path: Path) -> dict:
+    from learned.train import CHECKPOINT_FORMAT, CheckpointError, load_checkpoint
+    from learned.train_egodepth import CHECKPOINT_FORMAT as EGODEPTH_FORMAT
+
+    try:
+        ckpt, network = load_checkpoint(path), "flow"
+    except CheckpointError as first:
+        try:
+            ckpt, network = load_checkpoint(path, EGODEPTH_FORMAT), "egodepth"
+        except CheckpointError:
+            raise first from None
+    config = ckpt.get("config", {})
+    out = {"kind": "checkpoint", "network": network, "format": ckpt.get("format", CHECKPOINT_FORMAT),
+           "step": ckpt.get("step"), "steps": config.get("steps"), "epoch": ckpt.get("epoch"),
+           "resumable": "optimizer" in ckpt, "torch_version": ckpt.get("torch_version"),
+           "parameters": int(sum(int(np.prod(v.shape)) for v in ckpt["model"].values()))
+           if isinstance(ckpt.get("model"), dict) else None,
+           "config": {k: config[k] for k in ("num_events", "crop", "num_bins", "batch_size", "lr", "seed", "data")
+                      if k in config}}
+    return out
+
+
+def _calibration(path: Path) -> dict:
+    from eval.calibration import find_camchain, read_camchain
+
+    camchain = find_camchain(path)
+    stereo = read_camchain(camchain)
+    cams = {}
+    for name, cam in (("left", stereo.left), ("right", stereo.right)):
+        if cam is None:
+            continue
+        entry = {"resolution_wh": [int(v) for v in cam.resolution], "intrinsics": [float(v) for v in cam.intrinsics],
+                 "rectified": cam.projection_matrix is not None}
+        if name == "right" and cam.projection_matrix is not None:
+            p = np.asarray(cam.projection_matrix, dtype=np.float64)
+            entry["baseline_m"] = float(-p[0, 3] / p[0, 0]) if p[0, 0] else None
+        cams[name] = entry
+    folder = camchain.parent
+    maps = [name for name in ("left_x", "left_y", "right_x", "right_y") if any(folder.glob(f"*{name}_map.txt"))]
+    return {"kind": "calibration", "camchain": str(camchain), "cameras": cams, "rectification_maps": maps}
+
+
+def _evaluation(path: Path) -> dict:
+    m = json.loads((path / "metrics.json").read_text())
+    plain = {k: v for k, v in m.get("sequence_metrics", {}).items() if not isinstance(v, (dict, list))}
+    out = {"kind": "evaluation", "method": m.get("method"), "sequence": m.get("sequence"), "dt": m.get("dt"),
+           "protocol": m["protocol"].get("name") if isinstance(m.get("protocol"), dict) else m.get("protocol"),
+           "pred": m.get("files", {}).get("pred"), "sequence_metrics": plain}
+    if isinstance(m.get("egomotion"), dict):
+        out["egomotion"] = {k: v for k, v in m["egomotion"].items() if k in ("arpe_deg", "arre_rad", "n_windows")}
+    if isinstance(m.get("depth"), dict):
+        out["depth_error_m"] = dict(m["depth"])
+    return out
+
+
+def describe(path: str | os.PathLike) -> dict:
+    """The facts of ``path`` (module docstring), with ``path`` and ``kind``. Raises :class:`InfoError` for a
+    path of no known kind, and the readers' own errors (naming the file) for a damaged one."""
+    path = Path(path)
+    if not path.exists():
+        raise InfoError(f"{path}: no such file or folder")
+    if path.is_dir():
+        if (path / "metrics.json").is_file():
+            facts = _evaluation(path)
+        elif (path / "checkpoint.pt").is_file():
+            facts = {"kind": "training_run", "checkpoint": _checkpoint(path / "checkpoint.pt"),
+                     "files": sorted(p.name for p in path.iterdir())}
+        elif any(path.glob("*camchain*.yaml")):
+            facts = _calibration(path)
+        else:
+            raise InfoError(f"{path}: a folder without metrics.json (evaluation), checkpoint.pt (training run) "
+                            "or a camchain yaml (calibration)")
+    elif path.suffix.lower() == ".npz":
+        facts = _events_npz(path)
+    elif path.suffix.lower() in (".pt", ".pth"):
+        facts = _checkpoint(path)
+    elif path.suffix.lower() in (".yaml", ".yml"):
+        facts = _calibration(path)
+    else:
+        try:
+            f = h5py.File(path, "r")
+        except OSError as exc:
+            raise InfoError(f"{path}: not an .npz, .pt, .yaml or readable HDF5 file ({exc})") from exc
+        with f:
+            if "flow_px_per_s" in f and "status" in f:
+                kind = "result"
+            elif any(isinstance(f.get(f"davis/{c}/events"), h5py.Dataset) for c in ("left", "right")):
+                facts = _mvsec_data(path, f)
+                kind = None
+            elif isinstance(f.get("davis/left"), h5py.Group):
+                facts = _mvsec_gt(path, f)
+                kind = None
+            else:
+                raise InfoError(f"{path}: an HDF5 file that is no result file (flow_px_per_s, status), MVSEC "
+                                f"data (davis/<camera>/events) or ground truth (davis/left/...); top-level keys "
+                                f"{sorted(f.keys())}")
+        if kind == "result":
+            facts = _result(path)
+    return {"path": str(path), **facts}
+
+
+def _seconds(entry: dict) -> str:
+    if "first_s" not in entry:
+        return ""
+    return f", {entry['first_s']:.6f}-{entry['last_s']:.6f} s ({entry['last_s'] - entry['first_s']:.3f} s)"
+
+
+def _size(size) -> str:
+    return "" if size is None else f", {size[0]} x {size[1]} (H x W)"
+
+
+def format_info(facts: dict) -> list[str]:
+    """Lines for a person: the first names the file and its kind, the others are indented."""
+    kind, path = facts["kind"], facts["path"]
+    if kind == "events":
+        lines = [f"{path}: events (npz)", f"  {facts['events']:,} events{_seconds(facts)}{_size(facts['sensor_size'])}"]
+        if facts["events"]:
+            lines.append(f"  {100 * facts['positive_fraction']:.1f} % positive; largest x {facts['max_x']:g}, "
+                         f"y {facts['max_y']:g}")
+        return lines
+    if kind == "mvsec_data":
+        lines = [f"{path}: MVSEC data file"]
+        for cam, e in facts["cameras"].items():
+            extra = [f"{e['grayscale_frames']} grayscale frames"] if "grayscale_frames" in e else []
+            extra += ["IMU"] if e["imu"] else []
+            lines.append(f"  {cam}: {e['events']:,} events{_seconds(e)}{_size(e.get('sensor_size'))}"
+                         + (f"; {', '.join(extra)}" if extra else ""))
+        return lines
+    if kind == "mvsec_gt":
+        lines = [f"{path}: MVSEC ground truth (davis/left)"]
+        for key, e in facts["keys"].items():
+            lines.append(f"  {key}: {' x '.join(map(str, e['shape']))}{_seconds(e)}")
+        return lines or [f"{path}: MVSEC ground truth (davis/left), none of {[k for k, _ in _GT_KEYS]}"]
+    if kind == "result":
+        flagged = ", ".join(f"{k} {v}" for k, v in sorted(facts["flagged"].items()))
+        lines = [f"{path}: result file, method {facts['method']}",
+                 f"  {facts['windows']} windows{_seconds(facts)}{_size(facts['sensor_size'])}",
+                 f"  ok {facts['ok']}" + (f"; flagged: {flagged}" if flagged else "")]
+        if np.isfinite(facts["mean_loss_reduction"]):
+            lines.append(f"  mean loss reduction {100 * facts['mean_loss_reduction']:.1f} %, "
+                         f"{facts['mean_seconds']:.3g} s per ok window")
+        scalars = [name for name, shape in facts["extras"].items() if len(shape) == 1]
+        for name, shape in facts["extras"].items():
+            if len(shape) > 1:
+                lines.append(f"  {name}: {' x '.join(map(str, shape))}")
+        if scalars:
+            lines.append(f"  one value per window: {', '.join(scalars)}")
+        for key in ("linear_velocity_unit", "inverse_depth_unit", "checkpoint"):
+            if key in facts:
+                lines.append(f"  {key}: {facts[key]}")
+        lines.append(f"  settings: {', '.join(facts['settings'])}")
+        return lines
+    if kind in ("checkpoint", "training_run"):
+        c = facts if kind == "checkpoint" else facts["checkpoint"]
+        head = (f"{path}: {c['network']} network checkpoint" if kind == "checkpoint"
+                else f"{path}: training run ({', '.join(facts['files'])})")
+        lines = [head, f"  step {c['step']} of {c['steps']}, epoch {c['epoch']}; "
+                       + ("resumable" if c["resumable"] else "weights only (not resumable)")
+                       + (f"; {c['parameters']:,} parameters" if c["parameters"] is not None else "")
+                       + (f"; torch {c['torch_version']}" if c["torch_version"] else "")]
+        if c["config"]:
+            lines.append("  " + ", ".join(f"{k} = {v}" for k, v in c["config"].items()))
+        return lines
+    if kind == "calibration":
+        maps = facts["rectification_maps"]
+        lines = [f"{path}: calibration ({facts['camchain']}; rectification maps: "
+                 f"{', '.join(maps) if maps else 'none'})"]
+        for cam, e in facts["cameras"].items():
+            w, h = e["resolution_wh"]
+            fx, fy, cx, cy = e["intrinsics"]
+            lines.append(f"  {cam}: {w} x {h} px (W x H), fx {fx:.2f}, fy {fy:.2f}, cx {cx:.2f}, cy {cy:.2f}; "
+                         + ("rectified" if e["rectified"] else "no rectified projection")
+                         + (f", baseline {e['baseline_m']:.4f} m" if e.get("baseline_m") is not None else ""))
+        return lines
+    if kind == "evaluation":
+        def fmt(d):
+            return ", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in d.items())
+
+        lines = [f"{path}: evaluation of {facts['method']} on {facts['sequence']} (dt = {facts['dt']}, protocol "
+                 f"{facts['protocol']}; {facts['pred']})", f"  flow: {fmt(facts['sequence_metrics'])}"]
+        if "egomotion" in facts:
+            lines.append(f"  egomotion: {fmt(facts['egomotion'])}")
+        if "depth_error_m" in facts:
+            at = ", ".join(f"{k} m {v:.4g}" for k, v in facts["depth_error_m"].items())
+            lines.append(f"  depth error (m) at {at}")
+        return lines
+    raise InfoError(f"{path}: unknown kind {kind!r}")

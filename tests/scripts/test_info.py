@@ -1,0 +1,114 @@
+"""``cmax info``: every kind of file it knows, JSON output, and paths it does not know."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from scripts.cli import main
+from tests.eval.test_evaluate import V, make_pred, make_sequence
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def cli(capsys, *argv):
+    rc = main(["info", *map(str, argv)])
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("info")
+    seq = make_sequence(tmp)
+    pred = make_pred(tmp / "p.h5", seq["data"], 1, lambda k, t0, t1: V + np.array([1.0, 0]) / (t1 - t0))
+    assert main(["evaluate", "--data", str(seq["data"]), "--gt", str(seq["gt"]), "--pred", str(pred), "--dt", "1",
+                 "--out", str(tmp / "ev"), "--no-progress", "--figures", "0", "--all-windows"]) == 0
+    return {**seq, "pred": pred, "eval": tmp / "ev", "tmp": tmp}
+
+
+def test_events_data_gt_result_and_evaluation(files, capsys):
+    rc, out, err = cli(capsys, ROOT / "tests" / "data" / "davis346_sample.npz", files["data"], files["gt"],
+                       files["pred"], files["eval"])
+    assert rc == 0, err
+    assert "davis346_sample.npz: events (npz)\n  78,830 events, 1589163147.368868-1589163149.728813 s (2.360 s)" in out
+    with h5py.File(files["data"]) as f:
+        n = f["davis/left/events"].shape[0]
+        frames = f["davis/left/image_raw_ts"].shape[0]
+    assert f"MVSEC data file\n  left: {n:,} events" in out and f"{frames} grayscale frames" in out
+    with h5py.File(files["gt"]) as f:
+        flows = f["davis/left/flow_dist"].shape
+    assert "MVSEC ground truth (davis/left)" in out and f"  flow_dist: {' x '.join(map(str, flows))}" in out
+    with h5py.File(files["pred"]) as f:
+        k = f["status"].shape[0]
+    assert "result file, method" in out and f"  {k} windows" in out and f"  ok {k}" in out
+    assert "  flow: aee 1, outlier_pct 0" in out  # the evaluation's AEE: the prediction is 1 px off
+
+
+def test_json_is_strict_and_matches_the_files(files, capsys):
+    rc, out, err = cli(capsys, "--json", files["pred"], files["gt"])
+    assert rc == 0, err
+    result, gt = (json.loads(line) for line in out.splitlines())  # json.loads refuses NaN only if asked; check
+    assert "NaN" not in out
+    assert result["kind"] == "result" and result["windows"] == result["ok"] and result["flagged"] == {}
+    assert gt["kind"] == "mvsec_gt" and set(gt["keys"]) >= {"flow_dist"}
+
+
+def test_checkpoints_and_calibration(capsys):
+    rc, out, err = cli(capsys, ROOT / "learned" / "checkpoints" / "flownet_quarter_sim.pt",
+                       ROOT / "learned" / "checkpoints" / "egodepth_quarter_sim.pt")
+    assert rc == 0, err
+    assert "flownet_quarter_sim.pt: flow network checkpoint\n  step 4000 of 4000" in out
+    assert "egodepth_quarter_sim.pt: egodepth network checkpoint" in out
+    assert "weights only (not resumable)" in out
+
+
+def test_calibration_folder(tmp_path, capsys):
+    from eval.simulator import simulate
+
+    sim = simulate("indoor_flying", tmp_path, duration_s=0.05, seed=0, progress=False, camera_scale=0.25)
+    rc, out, err = cli(capsys, "--json", sim["calib_dir"])
+    assert rc == 0, err
+    facts = json.loads(out)
+    assert facts["kind"] == "calibration" and facts["cameras"]["right"]["baseline_m"] == pytest.approx(0.1, rel=0.01)
+    assert facts["rectification_maps"] == ["left_x", "left_y", "right_x", "right_y"]
+    rc, out, err = cli(capsys, sim["camchain"])
+    assert rc == 0, err
+    left, right = facts["cameras"]["left"], facts["cameras"]["right"]
+    assert f"  left: {left['resolution_wh'][0]} x {left['resolution_wh'][1]} px (W x H), fx " in out
+    assert f"rectified, baseline {right['baseline_m']:.4f} m" in out
+
+
+def test_paths_it_does_not_know(files, tmp_path, capsys):
+    rc, _, err = cli(capsys, tmp_path / "missing.h5")
+    assert rc == 2 and "missing.h5: no such file or folder" in err
+    (tmp_path / "notes.txt").write_text("hello")
+    rc, _, err = cli(capsys, tmp_path / "notes.txt")
+    assert rc == 2 and "notes.txt: not an .npz, .pt, .yaml or readable HDF5 file" in err
+    with h5py.File(tmp_path / "other.h5", "w") as f:
+        f["x"] = [1]
+    rc, _, err = cli(capsys, tmp_path / "other.h5")
+    assert rc == 2 and "an HDF5 file that is no result file" in err and "top-level keys ['x']" in err
+    (tmp_path / "empty").mkdir()
+    rc, _, err = cli(capsys, tmp_path / "empty")
+    assert rc == 2 and "a folder without metrics.json" in err
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    rc, _, err = cli(capsys, tmp_path / "bad.pt")
+    assert rc == 2 and "bad.pt: cannot read as a torch checkpoint" in err
+
+
+def test_training_run_folder(tmp_path, capsys):
+    from eval.simulator import simulate
+    from learned.train import TrainConfig, train
+
+    sim = simulate("indoor_flying", tmp_path / "sim", duration_s=0.2, seed=0, progress=False, camera_scale=0.25)
+    cfg = TrainConfig(num_events=600, crop=(32, 64), num_bins=5, batch_size=2, steps=2, checkpoint_every=2, seed=3)
+    train(cfg, sim["data"], tmp_path / "run", progress=False)
+    rc, out, err = cli(capsys, tmp_path / "run")
+    assert rc == 0, err
+    assert "run: training run (checkpoint.pt, config.json, metrics.csv)" in out
+    assert "  step 2 of 2, epoch 0; resumable" in out and "num_events = 600, crop = [32, 64]" in out
