@@ -4,17 +4,22 @@ A file is written to a temporary file in the target's own folder (so the final m
 one file system) and moved into place with ``os.replace`` only once it is complete; on any error the
 temporary file is removed and the target is untouched. The moved file gets the usual permissions
 (``0o666`` less the process umask), not ``mkstemp``'s private ``0o600``.
+
+A temporary file is named ``.NAME.PID.XXXXXXXX.tmp`` (``PID``: the writing process). A process killed
+while writing cannot remove its own, so the first temporary file a process makes in a folder first
+removes those there whose process no longer runs (:func:`remove_stale_temps`).
 """
 
 from __future__ import annotations
 
 import os
+import shutil
 import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-__all__ = ["atomic_path", "commit_temp", "discard_temp", "make_temp", "write_text_atomic"]
+__all__ = ["atomic_path", "commit_temp", "discard_temp", "make_temp", "remove_stale_temps", "write_text_atomic"]
 
 
 def _read_umask() -> int:
@@ -26,11 +31,62 @@ def _read_umask() -> int:
 _UMASK = _read_umask()
 
 
+#: (pid, folder) pairs whose stale temporaries this process has removed already (once per folder: a
+#: folder of many part files is not listed again for each)
+_SWEPT: set = set()
+
+
+def _writer_pid(entry: str) -> int | None:
+    """The PID in a temporary's name ``.NAME.PID.XXXXXXXX.tmp`` (NAME may hold dots), or None."""
+    if not (entry.startswith(".") and entry.endswith(".tmp")):
+        return None
+    parts = entry[1:-len(".tmp")].rsplit(".", 2)
+    return int(parts[1]) if len(parts) == 3 and parts[0] and parts[1].isdigit() else None
+
+
+def _running(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:
+        return True  # another user's process
+    return True
+
+
+def remove_stale_temps(folder: str | os.PathLike) -> list[Path]:
+    """Remove the temporaries (files or folders, ``.NAME.PID.*.tmp``) in ``folder`` whose writing process no
+    longer runs; returns what was removed. Those of running processes, this one's included, are kept."""
+    removed = []
+    try:
+        entries = list(os.scandir(folder))
+    except OSError:
+        return removed
+    for entry in entries:
+        pid = _writer_pid(entry.name)
+        if pid is None or pid == os.getpid() or _running(pid):
+            continue
+        try:
+            if entry.is_dir(follow_symlinks=False):
+                shutil.rmtree(entry.path)
+            else:
+                os.unlink(entry.path)
+            removed.append(Path(entry.path))
+        except OSError:
+            pass  # gone already, or not ours to remove
+    return removed
+
+
 def make_temp(path: str | os.PathLike) -> Path:
-    """A new empty temporary file beside ``path`` (its folder is created if needed)."""
+    """A new empty temporary file beside ``path`` (its folder is created if needed; the first in a folder
+    removes the stale temporaries of killed processes there)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    key = (os.getpid(), os.path.abspath(path.parent))
+    if key not in _SWEPT:
+        remove_stale_temps(path.parent)
+        _SWEPT.add(key)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
     return Path(tmp)
 

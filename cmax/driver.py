@@ -44,6 +44,7 @@ import json
 import multiprocessing
 import os
 import shutil
+import signal
 import sys
 import time
 import warnings
@@ -342,9 +343,27 @@ class _Runner:
 _WORKER_RUNNER: _Runner | None = None
 
 
-def _init_worker(runner: _Runner) -> None:
+def _init_worker(runner: _Runner, parent_pid: int | None = None) -> None:
     global _WORKER_RUNNER
     _WORKER_RUNNER = runner
+    if parent_pid is not None:
+        _die_with_parent(parent_pid)
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """Have the kernel kill this worker when its parent dies (Linux ``PR_SET_PDEATHSIG``): a parent killed
+    outright (SIGKILL, the OOM killer) cannot stop its workers, which would wait forever on its queue."""
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGKILL, 0, 0, 0)  # 1 = PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != parent_pid:  # the parent died before the call above
+        os._exit(1)
 
 
 def _work(k: int) -> tuple[int, str]:
@@ -584,7 +603,7 @@ def run_windows(solver: Callable, source: EventSource, windows, out: str | os.Pa
     else:
         # workers are started (forked) before the progress bar starts its monitor thread
         executor = ProcessPoolExecutor(min(jobs, len(todo)), mp_context=_mp_context(),
-                                       initializer=_init_worker, initargs=(runner,))
+                                       initializer=_init_worker, initargs=(runner, os.getpid()))
         try:
             futures = [executor.submit(_work, k) for k in todo]
             with bar() as progress_bar:

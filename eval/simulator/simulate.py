@@ -457,9 +457,11 @@ def write_result(result: SimResult, out_dir, name: str) -> dict:
     import shutil
     import tempfile
 
+    from cmax.atomic import remove_stale_temps
+
     final = Path(out_dir)
     final.mkdir(parents=True, exist_ok=True)
-    _drop_stale_temporaries(final, name)
+    remove_stale_temps(final)  # of killed runs (``.NAME.PID.*.tmp`` of processes that no longer run)
     tmp = Path(tempfile.mkdtemp(prefix=f".{name}.{os.getpid()}.", suffix=".tmp", dir=final))
     try:
         paths = _write_result_files(result, tmp, name)
@@ -489,23 +491,6 @@ def write_result(result: SimResult, out_dir, name: str) -> dict:
     return {"data": targets["data"], "gt": targets["gt"], "calib_dir": calib,
             "camchain": calib / paths["camchain"].name,
             "rectification_maps": [calib / m.name for m in paths["rectification_maps"]]}
-
-
-def _drop_stale_temporaries(folder: Path, name: str) -> None:
-    """Remove the temporary folders :func:`write_result` left in ``folder`` for ``name`` when its process was
-    killed (``.NAME.PID.*.tmp`` of a process that no longer runs)."""
-    import shutil
-
-    for tmp in folder.glob(f".{name}.*.tmp"):
-        pid = tmp.name[len(name) + 2:].split(".", 1)[0]
-        if not pid.isdigit() or int(pid) == os.getpid():
-            continue
-        try:
-            os.kill(int(pid), 0)
-        except ProcessLookupError:
-            shutil.rmtree(tmp, ignore_errors=True)
-        except OSError:
-            pass  # another user's running process
 
 
 def _write_result_files(result: SimResult, out: Path, name: str) -> dict:

@@ -6,8 +6,10 @@ from __future__ import annotations
 import json
 import os
 import re
+import sys
 from dataclasses import dataclass, field
 from functools import partial
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -300,6 +302,58 @@ def test_a_dead_worker_stops_the_run_cleanly_and_resume_completes_it(tmp_path):
     assert sorted(_calls(log)) == sorted(windows[k].t0_s for k in range(10) if k not in kept)
     run_windows(fake_solver, source, windows, tmp_path / "ref.h5", progress=False)
     _assert_same_files(out, tmp_path / "ref.h5")
+
+
+_KILLED_PARENT = """
+import os, sys, time
+from functools import partial
+from cmax.driver import InMemorySource, run_windows, windows_by_time
+from tests.cmax.test_driver import _events, fake_solver
+
+def slow(events, t0, t1, size, pids):
+    with open(pids, "a") as fh:
+        fh.write(f"{os.getpid()}\\n")
+    time.sleep(60)
+
+ev = _events()
+run_windows(partial(slow, pids=sys.argv[1]), InMemorySource(ev), windows_by_time(ev, 0.02), sys.argv[2], jobs=2,
+            progress=False)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
+def test_workers_die_with_a_parent_killed_outright(tmp_path):
+    import signal
+    import subprocess
+    import time
+
+    pids = tmp_path / "pids.txt"
+    root = Path(__file__).resolve().parents[2]
+    parent = subprocess.Popen([sys.executable, "-c", _KILLED_PARENT, str(pids), str(tmp_path / "r.h5")], cwd=root,
+                              env={**os.environ, "PYTHONPATH": str(root)})
+    deadline = time.time() + 120
+    while time.time() < deadline and (not pids.exists() or len(pids.read_text().split()) < 2):
+        time.sleep(0.2)
+    workers = [int(p) for p in pids.read_text().split()]
+    assert len(workers) == 2 and parent.pid not in workers
+    parent.send_signal(signal.SIGKILL)
+    parent.wait()
+
+    def alive(pid):
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return False
+        with open(f"/proc/{pid}/stat") as fh:  # a zombie waiting for its reaper is dead too
+            return fh.read().rsplit(")", 1)[1].split()[0] != "Z"
+
+    deadline = time.time() + 20
+    while time.time() < deadline and any(alive(pid) for pid in workers):
+        time.sleep(0.2)
+    left = [pid for pid in workers if alive(pid)]
+    for pid in left:
+        os.kill(pid, signal.SIGKILL)
+    assert left == []  # before, both waited on the dead parent's queue for ever
 
 
 def test_existing_output_and_settings_mismatch(tmp_path):
