@@ -442,6 +442,13 @@ def _open_parts(out: Path, windows: list[Window], sensor_size, attrs: dict, resu
     :func:`run_windows`), or None when ``out`` is finished with the same windows and settings (resume)."""
     manifest = _normalised(_manifest(windows, sensor_size, attrs))
     parts = parts_dir_for(out)
+    manifest_path = parts / "manifest.json"
+
+    def parts_of_this_run() -> bool:
+        try:
+            return json.loads(manifest_path.read_text()) == manifest
+        except (OSError, ValueError):
+            return False
 
     if out.exists() and not overwrite:
         if not resume:
@@ -450,22 +457,28 @@ def _open_parts(out: Path, windows: list[Window], sensor_size, attrs: dict, resu
         try:
             done = read_result(out, load_flow=False, extras=())
         except ResultFileError as exc:
-            raise DriverError(f"{out} exists but cannot be read ({exc}); use overwrite "
-                              f"(`{command} --overwrite`)") from exc
-        # (what was done to the finished file afterwards, e.g. cmax solve --smooth-velocity, is no setting)
-        old = {"attrs": {k: v for k, v in done.attrs.items() if k != POST_PROCESSING_KEY},
-               "sensor_size": list(done.sensor_size),
-               "windows": [[a, b] for a, b in zip(done.t0_s.tolist(), done.t1_s.tolist(), strict=True)]}
-        new = {"attrs": attrs, "sensor_size": list(sensor_size),
-               "windows": [[w.t0_s, w.t1_s] for w in windows]}
-        if old != new:
+            done = None
+            unreadable = exc
+        if done is not None:
+            # (what was done to the finished file afterwards, e.g. cmax solve --smooth-velocity, is no setting)
+            old = {"attrs": {k: v for k, v in done.attrs.items() if k != POST_PROCESSING_KEY},
+                   "sensor_size": list(done.sensor_size),
+                   "windows": [[a, b] for a, b in zip(done.t0_s.tolist(), done.t1_s.tolist(), strict=True)]}
+            new = {"attrs": attrs, "sensor_size": list(sensor_size),
+                   "windows": [[w.t0_s, w.t1_s] for w in windows]}
+            if old == new:
+                if parts.exists() and not keep_parts:
+                    shutil.rmtree(parts)
+                return None
+        # an earlier result of other settings (or an unreadable one) and the parts of an interrupted run
+        # with these settings (one started with overwrite): that run continues, and replaces the file at the end
+        if not (parts.exists() and parts_of_this_run()):
+            if done is None:
+                raise DriverError(f"{out} exists but cannot be read ({unreadable}); use overwrite "
+                                  f"(`{command} --overwrite`)") from unreadable
             raise DriverError(f"{out} exists and was made with other windows or settings (differences: "
                               f"{_mismatch(old, new)}); use overwrite (`{command} --overwrite`)")
-        if parts.exists() and not keep_parts:
-            shutil.rmtree(parts)
-        return None
 
-    manifest_path = parts / "manifest.json"
     if parts.exists():
         if overwrite:
             shutil.rmtree(parts)

@@ -867,6 +867,11 @@ def evaluate_flow(data_path, gt_path, pred_path, dt: int, protocol: str | FlowPr
                                 "file's frame windows; the data file's ranges were used"]
         # windows eligible for depth / egomotion: the prediction is ok and inside the section
         eligible = [r["k"] for r in records if not r["status"].startswith(("pred_not_ok", "outside_section"))]
+        if figures > 0:
+            # the figures about to be drawn replace the earlier evaluation's of the same names: its metrics.json
+            # goes first, so that an interrupted run never leaves it beside figures it did not draw (the
+            # windows are kept, a resume writes the new one)
+            (out_dir / "metrics.json").unlink(missing_ok=True)
         fig_paths: list[str] = []
         depth_key = next((key for key in ("depth_m", "inverse_depth") if key in inp.pred.extras), None)
         if depth_key is not None:

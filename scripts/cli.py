@@ -708,16 +708,32 @@ def _run_tables(args) -> int:
 
 # -- simulate -------------------------------------------------------------------------------------------
 
+def _no_file_above(path, option: str) -> None:
+    """Refuse an output path below an existing file (``/etc/passwd/x``): no folder can be made there."""
+    for above in Path(path).absolute().parents:
+        if above.exists():
+            if not above.is_dir():
+                raise CliError(f"{option} {path}: {above} is a file, so no folder can be made there")
+            return
+
+
 def _out_file(path, option: str = "--out", example: str = "result.h5") -> None:
-    """Refuse an output file argument that names an existing folder (before anything is written)."""
-    if path is not None and Path(path).is_dir():
+    """Refuse an output file argument that names an existing folder, or lies below a file (before anything
+    is written)."""
+    if path is None:
+        return
+    if Path(path).is_dir():
         raise CliError(f"{option} {path} is a folder; name the file to write (e.g. {Path(path) / example})")
+    _no_file_above(path, option)
 
 
 def _out_folder(path, option: str = "--out") -> None:
-    """Refuse an output folder argument that names an existing file."""
-    if path is not None and Path(path).exists() and not Path(path).is_dir():
+    """Refuse an output folder argument that names an existing file, or lies below one."""
+    if path is None:
+        return
+    if Path(path).exists() and not Path(path).is_dir():
         raise CliError(f"{option} {path} is a file; name a folder to write into")
+    _no_file_above(path, option)
 
 
 def _refuse_existing(paths, overwrite: bool, command: str) -> None:
@@ -1215,8 +1231,10 @@ def _format_warning(message, category, filename, lineno, line=None) -> str:
     return f"cmax: warning: {' '.join(str(message).split())}\n"
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Run ``cmax`` with ``argv`` (default ``sys.argv[1:]``); returns the exit status."""
+def main(argv: list[str] | None = None, *, nested: bool = False) -> int:
+    """Run ``cmax`` with ``argv`` (default ``sys.argv[1:]``); returns the exit status. ``nested``: run as a
+    step of another command (``cmax demo``), which says itself what an interrupt leaves: KeyboardInterrupt
+    propagates, without this command's message."""
     parser = build_parser()
     args = parser.parse_args(argv)
     if getattr(args, "run", None) is None:
@@ -1237,10 +1255,12 @@ def main(argv: list[str] | None = None) -> int:
     except (CliError, *_INPUT_ERRORS) as exc:
         message = " ".join(str(exc).split()) or type(exc).__name__
         if isinstance(exc, OSError) and exc.errno in _DISK_FULL:
-            message += f" (the disk is full); {_interrupted(args)}, once there is room"
+            message += f" (not enough disk space); {_interrupted(args)}, once there is room"
         print(f"cmax: error: {message}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
+        if nested:
+            raise
         print(f"cmax: interrupted; {_interrupted(args)}", file=sys.stderr)
         return 130
     finally:

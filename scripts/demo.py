@@ -127,14 +127,12 @@ def _say(message: str) -> None:
 
 
 def _cmax(args: list[str], what: str) -> None:
-    """Run one ``cmax`` subcommand in-process; a non-zero exit status raises :class:`DemoError`, an
-    interrupted one (status 130) KeyboardInterrupt again (the demo's own message, not the subcommand's)."""
+    """Run one ``cmax`` subcommand in-process; a non-zero exit status raises :class:`DemoError`; an
+    interrupt propagates without the subcommand's message (the demo's own says what is kept)."""
     from scripts.cli import main
 
     _say("$ cmax " + shlex.join(args))
-    rc = main(args)
-    if rc == 130:
-        raise KeyboardInterrupt
+    rc = main(args, nested=True)
     if rc != 0:
         raise DemoError(f"{what} failed (cmax {args[0]} exited with status {rc}; its message is above)")
 

@@ -259,6 +259,28 @@ def test_a_run_the_disk_cannot_hold_is_refused_before_the_first_window(tmp_path,
     assert report.computed == 7 and report.reused == 3
 
 
+def test_resume_continues_an_interrupted_overwrite_with_other_settings(tmp_path):
+    ev = _events()
+    windows = windows_by_time(ev, 0.02)
+    source = InMemorySource(ev)
+    out = tmp_path / "r.h5"
+    run_windows(fake_solver, source, windows, out, attrs={"scale": 1.0}, progress=False)
+    with pytest.raises(KeyboardInterrupt):
+        run_windows(partial(fake_solver, scale=2.0, interrupt_at=windows[4].t0_s), source, windows, out,
+                    attrs={"scale": 2.0}, overwrite=True, progress=False)
+    assert read_result(out).attrs == {"scale": 1.0}  # the earlier result is kept meanwhile
+    with pytest.raises(DriverError, match="made with other windows or settings"):  # parts of neither
+        run_windows(partial(fake_solver, scale=3.0), source, windows, out, attrs={"scale": 3.0}, resume=True,
+                    progress=False)
+    log = tmp_path / "calls.txt"
+    report = run_windows(partial(fake_solver, scale=2.0, log=log), source, windows, out, attrs={"scale": 2.0},
+                         resume=True, progress=False)
+    assert report.reused == 4 and report.computed == 6 and len(_calls(log)) == 6
+    run_windows(partial(fake_solver, scale=2.0), source, windows, tmp_path / "ref.h5", attrs={"scale": 2.0},
+                progress=False)
+    _assert_same_files(out, tmp_path / "ref.h5")
+
+
 def test_resume_with_existing_parts_in_parallel(tmp_path):
     ev = _events()
     windows = windows_by_time(ev, 0.02)

@@ -189,6 +189,22 @@ def test_writer_errors_leave_nothing_behind(tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
+def test_a_file_the_disk_cannot_hold_is_refused_before_hdf5_starts(tmp_path, monkeypatch):
+    import errno
+    import shutil
+
+    import cmax.result_file as rf
+
+    need = 10 * (2 * H * W * 4 + 3 * 8)  # 10 windows: the flow and a (3,) float64 extra each
+    real = shutil.disk_usage
+    monkeypatch.setattr(rf.shutil, "disk_usage", lambda p: real(p)._replace(free=need - 1))
+    with pytest.raises(OSError, match=rf"w.h5 needs about {need / 1e9:.3g} GB \(uncompressed\), but its disk has") as e:
+        ResultWriter(tmp_path / "w.h5", 10, (H, W), extra_specs={"omega": ((3,), float)})
+    assert e.value.errno == errno.ENOSPC and list(tmp_path.iterdir()) == []
+    monkeypatch.setattr(rf.shutil, "disk_usage", lambda p: real(p)._replace(free=need))
+    ResultWriter(tmp_path / "w.h5", 10, (H, W), extra_specs={"omega": ((3,), float)}).abort()
+
+
 def test_existing_file_is_replaced_only_on_commit(tmp_path):
     path = write_result(tmp_path / "r.h5", _result(0))
     with pytest.raises(RuntimeError):

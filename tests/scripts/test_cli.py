@@ -142,6 +142,31 @@ def test_module_entry_point():
     assert done.returncode == 0 and "solve" in done.stdout
 
 
+_CTRL_C_AT_START = """
+import sys
+class Interrupt:  # a Ctrl-C that arrives while scripts.cli and its libraries are imported
+    def find_spec(self, name, path=None, target=None):
+        if name == "scripts.cli":
+            raise KeyboardInterrupt
+sys.meta_path.insert(0, Interrupt())
+from scripts.entry import main
+sys.exit(main())
+"""
+
+
+def test_console_command_and_a_ctrl_c_while_it_starts():
+    import tomllib
+
+    with open(ROOT / "pyproject.toml", "rb") as fh:
+        assert tomllib.load(fh)["project"]["scripts"]["cmax"] == "scripts.entry:main"
+    done = subprocess.run([sys.executable, "-m", "scripts.entry", "--help"], cwd=ROOT, capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 0 and "solve" in done.stdout
+    done = subprocess.run([sys.executable, "-c", _CTRL_C_AT_START], cwd=ROOT, capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 130 and done.stderr == "cmax: interrupted while starting; nothing was written\n"
+
+
 def test_closed_pipe_stops_quietly(tmp_path):
     # `cmax ... | head`: the reader leaves while cmax still writes. A stand-in `tables` command writes
     # 10 MB into a pipe whose reader takes one byte and exits.
@@ -312,6 +337,11 @@ def test_output_that_is_a_folder_is_refused_before_anything_is_written(tmp_path,
         rc, _, err = _run(capsys, src, "--out", folder, *extra)
         assert rc == 2 and f"--out {folder} is a folder; name the file to write" in err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ev.npz", "out"] and not any(folder.iterdir())
+    # below a file no folder can be made: said so, not "File exists" of the file above
+    rc, _, err = _run(capsys, src, "--out", src / "sub" / "r.h5")
+    assert rc == 2 and f"--out {src / 'sub' / 'r.h5'}: {src} is a file, so no folder can be made there" in err
+    rc = main(["simulate", "rotation", "--out", str(src / "sims"), "--duration", "0.1"])
+    assert rc == 2 and f"{src} is a file, so no folder can be made there" in capsys.readouterr().err
     # a very high --min-window-events is said to take every event
     rc, _, err = _run(capsys, src, "--out", tmp_path / "r.h5", "--min-window-events", 10**8)
     assert rc == 0 and "is more than the input's 3000 events: every window is solved on all of them" in err
@@ -352,7 +382,7 @@ def test_a_full_disk_says_what_was_kept(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(cmax.driver, "_write_part", write_part)
     rc, _, err = _run(capsys, npz, "--out", tmp_path / "r.h5", "--window-ms", 30)
     assert rc == 2
-    assert ("cmax: error: [Errno 28] No space left on device (the disk is full); finished windows are kept, run "
+    assert ("cmax: error: [Errno 28] No space left on device (not enough disk space); finished windows are kept, run "
             "again with --resume to continue, once there is room") in err
     assert [p.name for p in (tmp_path / "r.h5.parts").glob("*.npz")] == ["0000000.npz"]
 

@@ -111,6 +111,32 @@ def test_an_earlier_evaluation_of_other_inputs_is_kept_unless_overwrite(evaluate
     assert rc == 2 and "exclude each other" in err
 
 
+def test_an_overwrite_stopped_while_drawing_leaves_no_earlier_metrics_beside_new_figures(evaluated, tmp_path,
+                                                                                           capsys, monkeypatch):
+    import eval.evaluate as ev
+
+    seq, pred, out, rc, _, _ = evaluated
+    assert rc == 0 and (out / "metrics.json").is_file()
+    other = make_pred(tmp_path / "other.h5", seq["data"], 1, lambda k, t0, t1: V)
+    args = ["evaluate", "--data", seq["data"], "--gt", seq["gt"], "--dt", 1, "--out", out, "--no-progress",
+            "--all-windows", "--pred", other, "--figures", 1]
+    real = ev._window_figures
+
+    def stopped(*a, **k):
+        real(*a, **k)  # the new figures are drawn over the earlier ones ...
+        raise KeyboardInterrupt  # ... and the run stops before its metrics.json
+
+    monkeypatch.setattr(ev, "_window_figures", stopped)
+    rc, _, err = cli(capsys, *args, "--overwrite")
+    assert rc == 130 and "run again with --resume" in err
+    assert not (out / "metrics.json").exists()  # not the earlier evaluation's, beside the new figures
+    monkeypatch.setattr(ev, "_window_figures", real)
+    rc, stdout, err = cli(capsys, *args, "--resume")
+    assert rc == 0 and "AEE 0.000 px" in stdout, err
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["files"]["pred"] == str(other.resolve()) and all((out / f).is_file() for f in m["figures"])
+
+
 def test_evaluate_bad_input(tmp_path, capsys):
     seq = make_sequence(tmp_path)
     pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V)

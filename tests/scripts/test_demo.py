@@ -218,3 +218,18 @@ def test_demo_bad_input(checkpoint, tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["--help"])
     assert "demo" in capsys.readouterr().out
+
+
+def test_an_interrupted_step_leaves_the_message_to_the_demo(tmp_path, capsys, monkeypatch):
+    import scripts.cli
+    from scripts.demo import _cmax
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(scripts.cli, "load_results", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        _cmax(["tables", str(tmp_path)], "the tables")
+    assert "cmax: interrupted" not in capsys.readouterr().err  # not the step's own advice (e.g. a --resume)
+    assert scripts.cli.main(["tables", str(tmp_path)]) == 130  # run alone, it says what it kept
+    assert "cmax: interrupted; nothing was written" in capsys.readouterr().err
