@@ -12,6 +12,7 @@ removes those there whose process no longer runs (:func:`remove_stale_temps`).
 
 from __future__ import annotations
 
+import errno
 import os
 import shutil
 import tempfile
@@ -19,7 +20,8 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-__all__ = ["atomic_path", "commit_temp", "discard_temp", "make_temp", "remove_stale_temps", "write_text_atomic"]
+__all__ = ["atomic_path", "commit_temp", "discard_temp", "free_bytes", "make_temp", "remove_stale_temps",
+           "require_free", "write_text_atomic"]
 
 
 def _read_umask() -> int:
@@ -75,6 +77,27 @@ def remove_stale_temps(folder: str | os.PathLike) -> list[Path]:
         except OSError:
             pass  # gone already, or not ours to remove
     return removed
+
+
+def free_bytes(path: str | os.PathLike) -> int | None:
+    """Bytes free for this user on the disk that holds (or would hold) ``path``, or None where it cannot
+    be told."""
+    where = Path(path).absolute()
+    while not where.exists() and where != where.parent:
+        where = where.parent
+    try:
+        return int(shutil.disk_usage(where).free)
+    except OSError:
+        return None
+
+
+def require_free(path: str | os.PathLike, nbytes: int, what: str) -> None:
+    """``OSError(ENOSPC)`` naming ``path`` where its disk has fewer than ``nbytes`` free: checked before a
+    write that HDF5 or torch would fail badly (a crash, or an error that names no file) on a full disk."""
+    free = free_bytes(path)
+    if free is not None and nbytes > free:
+        raise OSError(errno.ENOSPC, f"{path}: {what} needs about {nbytes / 1e9:.3g} GB, but its disk has "
+                                    f"{free / 1e9:.3g} GB free")
 
 
 def make_temp(path: str | os.PathLike) -> Path:

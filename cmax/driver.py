@@ -58,7 +58,7 @@ from typing import Protocol
 import numpy as np
 from tqdm import tqdm
 
-from .atomic import atomic_path, write_text_atomic
+from .atomic import atomic_path, free_bytes, write_text_atomic
 from .events import Events, EventsError, EventValuesError
 from .result_file import ResultFileError, ResultWriter, WindowRecord, read_result, to_jsonable
 
@@ -496,7 +496,7 @@ def _open_parts(out: Path, windows: list[Window], sensor_size, attrs: dict, resu
                                   f"{_mismatch(old, manifest)}); use overwrite (`{command} --overwrite`)")
     fresh = not parts.exists()
     if fresh:
-        _check_space(parts, len(windows), sensor_size)
+        _check_space(parts, len(windows), len(windows), sensor_size)
         parts.mkdir(parents=True)
         write_text_atomic(manifest_path, json.dumps(manifest))
 
@@ -512,25 +512,22 @@ def _open_parts(out: Path, windows: list[Window], sensor_size, attrs: dict, resu
                               stacklevel=3)
                 path.unlink()
     if not fresh:
-        _check_space(parts, len(windows) - len(done_ks), sensor_size)
+        _check_space(parts, len(windows) - len(done_ks), len(windows), sensor_size)
     return parts, done_ks
 
 
-def _check_space(parts: Path, n: int, sensor_size) -> None:
-    """Refuse a run whose ``n`` part files (each with at least the window's float32 dense flow) cannot fit
-    on the disk of ``parts``: found before the first window, not when the disk is full."""
-    where = parts
-    while not where.exists() and where != where.parent:
-        where = where.parent
-    try:
-        free = shutil.disk_usage(where).free
-    except OSError:
-        return  # no figure to check against: the writes themselves will tell
-    need = n * 2 * int(sensor_size[0]) * int(sensor_size[1]) * 4
-    if need > free:
-        raise DriverError(f"{n} windows need at least {need / 1e9:.3g} GB of part files in {parts} (a "
-                          f"{sensor_size[0]} x {sensor_size[1]} dense flow each), but its disk has "
-                          f"{free / 1e9:.3g} GB free; use fewer or longer windows, or free space")
+def _check_space(parts: Path, n: int, total: int, sensor_size) -> None:
+    """Refuse a run whose ``n`` part files and result file of ``total`` windows (each with at least the
+    window's float32 dense flow; both are on the disk while the result is assembled) cannot fit on the disk
+    of ``parts``: found before the first window, not when the disk is full."""
+    free = free_bytes(parts)
+    per = 2 * int(sensor_size[0]) * int(sensor_size[1]) * 4
+    need = (n + total) * per
+    if free is not None and need > free:
+        raise DriverError(f"{n} windows to solve and a result of {total} need at least {need / 1e9:.3g} GB for "
+                          f"the part files in {parts} and the result (a {sensor_size[0]} x {sensor_size[1]} "
+                          f"dense flow each), but the disk has {free / 1e9:.3g} GB free; use fewer or longer "
+                          "windows, or free space")
 
 
 def _finish(out: Path, parts: Path, windows: list[Window], sensor_size, attrs: dict, keep_parts: bool,

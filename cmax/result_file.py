@@ -32,7 +32,6 @@ larger than memory can be assembled.
 
 from __future__ import annotations
 
-import errno
 import json
 import os
 import shutil
@@ -42,7 +41,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from .atomic import commit_temp, discard_temp, make_temp
+from .atomic import commit_temp, discard_temp, make_temp, require_free
 
 __all__ = [
     "FORMAT_NAME",
@@ -145,21 +144,6 @@ class SolveResult:
         return np.array([s == "ok" for s in self.status], dtype=bool)
 
 
-def _check_room(path: Path, nbytes: int) -> None:
-    """Refuse to start a file of about ``nbytes`` (uncompressed; lzf saves little on float flows) where the
-    disk has less free: HDF5 fails badly on a full disk (the process can crash), so it is checked first."""
-    where = path.parent
-    while not where.exists() and where != where.parent:
-        where = where.parent
-    try:
-        free = shutil.disk_usage(where).free
-    except OSError:
-        return
-    if nbytes > free:
-        raise OSError(errno.ENOSPC, f"{path} needs about {nbytes / 1e9:.3g} GB (uncompressed), but its disk has "
-                                    f"{free / 1e9:.3g} GB free")
-
-
 def to_jsonable(value):
     """Settings as plain JSON values (dicts, lists, numbers, strings, None); numpy values and paths are
     converted, tuples become lists. Anything else raises :class:`ResultFileError`."""
@@ -229,8 +213,10 @@ class ResultWriter:
                 raise ResultFileError(f"extra array name {name!r} is reserved or invalid")
             self.extra_specs[name] = (tuple(int(s) for s in shape), np.dtype(dtype))
         self._written = np.zeros(k, dtype=bool)
-        _check_room(self.path, k * (2 * h * w * 4 + sum(int(np.prod(shape)) * dt.itemsize
-                                                      for shape, dt in self.extra_specs.values())))
+        # (uncompressed: lzf saves little on float flows; HDF5 can crash the process on a full disk)
+        require_free(self.path, k * (2 * h * w * 4 + sum(int(np.prod(shape)) * dt.itemsize
+                                                         for shape, dt in self.extra_specs.values())),
+                     "the result file (uncompressed)")
         self._tmp = make_temp(self.path)
         try:
             self._f = h5py.File(self._tmp, "w")

@@ -67,6 +67,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import errno
 import hashlib
 import json
 import math
@@ -84,7 +85,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 from tqdm import tqdm
 
-from cmax.atomic import atomic_path, write_text_atomic
+from cmax.atomic import atomic_path, free_bytes, write_text_atomic
 
 try:
     import tomllib
@@ -549,7 +550,14 @@ def _read_metrics(path: Path, max_step: int) -> tuple[list[str] | None, list[lis
 def _save_checkpoint(path: Path, state: dict) -> None:
     # through a file handle: torch names the archive inside after a path, and the temporary one is random
     with atomic_path(path) as tmp, tmp.open("wb") as fh:
-        torch.save(state, fh)
+        try:
+            torch.save(state, fh)
+        except RuntimeError as exc:  # torch's own words for a full disk name neither the file nor the disk
+            free = free_bytes(tmp)  # (while the partial temporary still takes its room)
+            if free is not None and free < (1 << 20):
+                raise OSError(errno.ENOSPC, f"{path}: cannot be written, its disk has {free:,} bytes free "
+                                            f"(torch.save: {' '.join(str(exc).split())})") from exc
+            raise
 
 
 def data_fingerprint(data_files) -> list[list]:

@@ -457,11 +457,14 @@ def write_result(result: SimResult, out_dir, name: str) -> dict:
     import shutil
     import tempfile
 
-    from cmax.atomic import remove_stale_temps
+    from cmax.atomic import remove_stale_temps, require_free
 
     final = Path(out_dir)
     final.mkdir(parents=True, exist_ok=True)
     remove_stale_temps(final)  # of killed runs (``.NAME.PID.*.tmp`` of processes that no longer run)
+    # the events as written (float64 x, y, t, p): the least the files take (the frames and GT are compressed);
+    # HDF5 can crash the process on a full disk, so it is checked first
+    require_free(final / name, sum(32 * len(ev) for ev in result.events.values()), "the simulated sequence")
     tmp = Path(tempfile.mkdtemp(prefix=f".{name}.{os.getpid()}.", suffix=".tmp", dir=final))
     try:
         paths = _write_result_files(result, tmp, name)

@@ -233,28 +233,29 @@ def test_resume_after_interrupt_redoes_nothing_and_equals_uninterrupted(tmp_path
 def test_a_run_the_disk_cannot_hold_is_refused_before_the_first_window(tmp_path, monkeypatch):
     import shutil
 
-    import cmax.driver as driver
+    import cmax.atomic as atomic
 
     ev = _events()
     windows = windows_by_time(ev, 0.02)  # 10 windows of a 48 x 64 flow: 24,576 bytes of part file each
     source = InMemorySource(ev)
     out = tmp_path / "sub" / "r.h5"
     real = shutil.disk_usage
-    free = {"bytes": 9 * 2 * 48 * 64 * 4}
+    free = {"bytes": 19 * 2 * 48 * 64 * 4}  # 10 parts and the result need 20 windows' flows
 
     def usage(path):
         return real(path)._replace(free=free["bytes"])
 
-    monkeypatch.setattr(driver.shutil, "disk_usage", usage)
-    with pytest.raises(DriverError, match=r"10 windows need at least 0.000246 GB of part files in .*r.h5.parts "
-                                          r"\(a 48 x 64 dense flow each\), but its disk has 0.000221 GB free"):
+    monkeypatch.setattr(atomic.shutil, "disk_usage", usage)
+    with pytest.raises(DriverError, match=r"10 windows to solve and a result of 10 need at least 0.000492 GB for "
+                                          r"the part files in .*r.h5.parts and the result \(a 48 x 64 dense flow "
+                                          r"each\), but the disk has 0.000467 GB free"):
         run_windows(fake_solver, source, windows, out, progress=False)
     assert not parts_dir_for(out).exists() and not out.exists()  # nothing started, nothing to clear
-    # a resume needs room for the windows not done yet only
+    # a resume needs room for the windows not done yet (and the result)
     with pytest.raises(KeyboardInterrupt):
         free["bytes"] = real(tmp_path).free
         run_windows(partial(fake_solver, interrupt_at=windows[3].t0_s), source, windows, out, progress=False)
-    free["bytes"] = 7 * 2 * 48 * 64 * 4
+    free["bytes"] = 17 * 2 * 48 * 64 * 4 + 4096
     report = run_windows(fake_solver, source, windows, out, resume=True, progress=False)
     assert report.computed == 7 and report.reused == 3
 

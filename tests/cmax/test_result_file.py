@@ -193,15 +193,16 @@ def test_a_file_the_disk_cannot_hold_is_refused_before_hdf5_starts(tmp_path, mon
     import errno
     import shutil
 
-    import cmax.result_file as rf
+    import cmax.atomic as atomic
 
     need = 10 * (2 * H * W * 4 + 3 * 8)  # 10 windows: the flow and a (3,) float64 extra each
     real = shutil.disk_usage
-    monkeypatch.setattr(rf.shutil, "disk_usage", lambda p: real(p)._replace(free=need - 1))
-    with pytest.raises(OSError, match=rf"w.h5 needs about {need / 1e9:.3g} GB \(uncompressed\), but its disk has") as e:
+    monkeypatch.setattr(atomic.shutil, "disk_usage", lambda p: real(p)._replace(free=need - 1))
+    message = rf"w.h5: the result file \(uncompressed\) needs about {need / 1e9:.3g} GB, but its disk has"
+    with pytest.raises(OSError, match=message) as e:
         ResultWriter(tmp_path / "w.h5", 10, (H, W), extra_specs={"omega": ((3,), float)})
     assert e.value.errno == errno.ENOSPC and list(tmp_path.iterdir()) == []
-    monkeypatch.setattr(rf.shutil, "disk_usage", lambda p: real(p)._replace(free=need))
+    monkeypatch.setattr(atomic.shutil, "disk_usage", lambda p: real(p)._replace(free=need))
     ResultWriter(tmp_path / "w.h5", 10, (H, W), extra_specs={"omega": ((3,), float)}).abort()
 
 

@@ -379,3 +379,17 @@ def test_imu_matches_trajectory():
     _, rot = build_scene("rotation", 1.0, seed=0)
     r0 = rot.imu([0.0])[0]
     assert np.allclose(r0[:3], [0.0, -9.81, 0.0], atol=1e-6)
+
+
+def test_a_sequence_the_disk_cannot_hold_is_refused_before_hdf5_starts(tmp_path, monkeypatch):
+    import errno
+    import shutil
+
+    import cmax.atomic
+
+    real = shutil.disk_usage
+    monkeypatch.setattr(cmax.atomic.shutil, "disk_usage", lambda p: real(p)._replace(free=1000))
+    with pytest.raises(OSError, match=r"sim: the simulated sequence needs about .* GB, but its disk has 1e-06 GB") as e:
+        simulate("indoor_flying", tmp_path / "out", duration_s=0.05, seed=0, progress=False, camera_scale=0.25,
+                 name="sim")
+    assert e.value.errno == errno.ENOSPC and list((tmp_path / "out").iterdir()) == []

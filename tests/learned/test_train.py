@@ -284,6 +284,22 @@ def test_torn_metrics_row_and_disk_full_keep_the_run_consistent(straight, sim_fi
     monkeypatch.setattr(train_mod.torch, "save", disk_full)
     with pytest.raises(OSError, match="No space left"):
         train(dataclasses.replace(CFG, steps=7), sim_file, copy, resume=True, progress=False)
+    # torch's own error on a full disk ("unexpected pos ...") names no file: said to be the disk, with the path
+    import cmax.atomic
+
+    def torch_full(obj, f, *args, **kwargs):
+        f.write(b"partial")
+        raise RuntimeError("[enforce fail at inline_container.cc:672] . unexpected pos 1596864 vs 1596752")
+
+    monkeypatch.setattr(train_mod.torch, "save", torch_full)
+    monkeypatch.setattr(train_mod, "free_bytes", lambda path: 512)
+    with pytest.raises(OSError, match=r"checkpoint.pt: cannot be written, its disk has 512 bytes free "
+                                      r"\(torch.save: \[enforce fail .*unexpected pos") as e:
+        train(dataclasses.replace(CFG, steps=7), sim_file, copy, resume=True, progress=False)
+    assert e.value.errno == 28
+    monkeypatch.setattr(train_mod, "free_bytes", cmax.atomic.free_bytes)  # room on the disk: torch's error as it is
+    with pytest.raises(RuntimeError, match="unexpected pos"):
+        train(dataclasses.replace(CFG, steps=7), sim_file, copy, resume=True, progress=False)
     monkeypatch.undo()
     assert load_checkpoint(copy / "checkpoint.pt")["step"] == 6  # the previous checkpoint survives
     assert _same_weights(run / "checkpoint.pt", copy / "checkpoint.pt")
