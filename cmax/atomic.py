@@ -5,23 +5,28 @@ one file system) and moved into place with ``os.replace`` only once it is comple
 temporary file is removed and the target is untouched. The moved file gets the usual permissions
 (``0o666`` less the process umask), not ``mkstemp``'s private ``0o600``.
 
-A temporary file is named ``.NAME.PID.XXXXXXXX.tmp`` (``PID``: the writing process). A process killed
-while writing cannot remove its own, so the first temporary file a process makes in a folder first
-removes those there whose process no longer runs (:func:`remove_stale_temps`).
+A temporary file is named ``.NAME.PID-HOST.XXXXXXXX.tmp`` (``PID``: the writing process, ``HOST``: a tag of
+its machine). A process killed while writing cannot remove its own, so the first temporary file a process
+makes in a folder first removes those there that a process of this machine wrote, that no longer runs,
+and that nothing touched for a minute (:func:`remove_stale_temps`).
 """
 
 from __future__ import annotations
 
 import errno
+import hashlib
 import os
+import re
 import shutil
+import socket
 import tempfile
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-__all__ = ["atomic_path", "commit_temp", "discard_temp", "free_bytes", "make_temp", "remove_stale_temps",
-           "require_free", "write_text_atomic"]
+__all__ = ["STALE_AFTER_S", "atomic_path", "commit_temp", "discard_temp", "free_bytes", "host_tag", "make_temp",
+           "remove_stale_temps", "require_free", "sweep_once", "temp_prefix", "write_text_atomic"]
 
 
 def _read_umask() -> int:
@@ -37,13 +42,30 @@ _UMASK = _read_umask()
 #: folder of many part files is not listed again for each)
 _SWEPT: set = set()
 
+#: A temporary untouched for less than this is never removed, whatever its name says (a writer in another
+#: PID namespace of this host that looks dead from here)
+STALE_AFTER_S = 60.0
+
+
+def host_tag() -> str:
+    """6 hex digits of this machine's name: a temporary's PID means something only on the machine that wrote
+    it (folders on a shared file system are written from several)."""
+    return hashlib.sha1(socket.gethostname().encode("utf-8", "replace")).hexdigest()[:6]
+
+
+def temp_prefix(name: str) -> str:
+    """``.NAME.PID-HOST.``: the start of the name of a temporary for ``name`` written by this process (the
+    random part and ``.tmp`` follow: ``tempfile.mkstemp(prefix=temp_prefix(name), suffix=".tmp")``)."""
+    return f".{name}.{os.getpid()}-{host_tag()}."
+
+
+_TEMP = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)-(?P<host>[0-9a-f]{6})\.[a-z0-9_]{8}\.tmp$")
+
 
 def _writer_pid(entry: str) -> int | None:
-    """The PID in a temporary's name ``.NAME.PID.XXXXXXXX.tmp`` (NAME may hold dots), or None."""
-    if not (entry.startswith(".") and entry.endswith(".tmp")):
-        return None
-    parts = entry[1:-len(".tmp")].rsplit(".", 2)
-    return int(parts[1]) if len(parts) == 3 and parts[0] and parts[1].isdigit() else None
+    """The PID in the name of a temporary of :func:`temp_prefix` written on this machine, or None."""
+    m = _TEMP.match(entry)
+    return int(m["pid"]) if m and m["host"] == host_tag() else None
 
 
 def _running(pid: int) -> bool:
@@ -56,19 +78,36 @@ def _running(pid: int) -> bool:
     return True
 
 
+def _last_touched(path: str) -> float:
+    """The newest modification time of ``path`` and, for a folder, of everything in it."""
+    newest = os.lstat(path).st_mtime
+    if os.path.isdir(path) and not os.path.islink(path):
+        for root, dirs, files in os.walk(path):
+            for name in dirs + files:
+                try:
+                    newest = max(newest, os.lstat(os.path.join(root, name)).st_mtime)
+                except OSError:
+                    pass
+    return newest
+
+
 def remove_stale_temps(folder: str | os.PathLike) -> list[Path]:
-    """Remove the temporaries (files or folders, ``.NAME.PID.*.tmp``) in ``folder`` whose writing process no
-    longer runs; returns what was removed. Those of running processes, this one's included, are kept."""
+    """Remove the temporaries (files or folders named by :func:`temp_prefix`) in ``folder`` that this machine's
+    processes wrote, whose process no longer runs and that nothing touched for :data:`STALE_AFTER_S`; returns
+    what was removed. Those of running processes, this one's included, and other names are kept."""
     removed = []
     try:
         entries = list(os.scandir(folder))
     except OSError:
         return removed
+    now = time.time()
     for entry in entries:
         pid = _writer_pid(entry.name)
         if pid is None or pid == os.getpid() or _running(pid):
             continue
         try:
+            if now - _last_touched(entry.path) < STALE_AFTER_S:
+                continue
             if entry.is_dir(follow_symlinks=False):
                 shutil.rmtree(entry.path)
             else:
@@ -77,6 +116,14 @@ def remove_stale_temps(folder: str | os.PathLike) -> list[Path]:
         except OSError:
             pass  # gone already, or not ours to remove
     return removed
+
+
+def sweep_once(folder: str | os.PathLike) -> None:
+    """:func:`remove_stale_temps` of ``folder``, the first time this process asks for it."""
+    key = (os.getpid(), os.path.abspath(folder))
+    if key not in _SWEPT and os.path.isdir(folder):
+        remove_stale_temps(folder)
+        _SWEPT.add(key)
 
 
 def free_bytes(path: str | os.PathLike) -> int | None:
@@ -105,11 +152,8 @@ def make_temp(path: str | os.PathLike) -> Path:
     removes the stale temporaries of killed processes there)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    key = (os.getpid(), os.path.abspath(path.parent))
-    if key not in _SWEPT:
-        remove_stale_temps(path.parent)
-        _SWEPT.add(key)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp", dir=path.parent)
+    sweep_once(path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=temp_prefix(path.name), suffix=".tmp", dir=path.parent)
     os.close(fd)
     return Path(tmp)
 

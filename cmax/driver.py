@@ -58,7 +58,7 @@ from typing import Protocol
 import numpy as np
 from tqdm import tqdm
 
-from .atomic import atomic_path, free_bytes, write_text_atomic
+from .atomic import atomic_path, free_bytes, sweep_once, write_text_atomic
 from .events import Events, EventsError, EventValuesError
 from .result_file import ResultFileError, ResultWriter, WindowRecord, read_result, to_jsonable
 
@@ -520,6 +520,8 @@ def _check_space(parts: Path, n: int, total: int, sensor_size) -> None:
     """Refuse a run whose ``n`` part files and result file of ``total`` windows (each with at least the
     window's float32 dense flow; both are on the disk while the result is assembled) cannot fit on the disk
     of ``parts``: found before the first window, not when the disk is full."""
+    for folder in (parts.parent, parts):  # the room a killed run's temporaries took is free again first
+        sweep_once(folder)
     free = free_bytes(parts)
     per = 2 * int(sensor_size[0]) * int(sensor_size[1]) * 4
     need = (n + total) * per

@@ -119,9 +119,12 @@ class Events:
             return []
         start = float(self.t[0])
         last = float(self.t[-1])
-        if not start + window_s > start:
+        # the window bounds t0 + k w must rise by a step the times can hold up to the last (float64 seconds:
+        # about 2.4e-7 s at 2**30 s, a clock since 1990 in seconds)
+        if window_s < 2 * np.spacing(max(abs(start), abs(last))):
+            t = max(abs(start), abs(last))
             raise EventsError(f"window length {window_s:.6g} s is below the resolution of the events' times "
-                              f"(about {np.spacing(start):.3g} s at t = {start} s)")
+                              f"(about {np.spacing(t):.3g} s at t = {t} s)")
         span = (last - start) / window_s
         if span >= MAX_WINDOWS:
             raise EventsError(f"window length {window_s:.6g} s makes {span:.3g} windows of the events' "

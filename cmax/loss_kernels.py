@@ -476,6 +476,7 @@ def splat(xw, yw, shape: tuple[int, int], channel=None, weight=None, num_channel
     """Bilinear splat of points into (num_channels, H, W) float64 (the image of warped events).
 
     ``channel`` (int per point, default 0) picks the image; ``weight`` (default 1) scales each point.
+    NaN or inf points or weights raise ValueError (as do the other kernels' here).
     """
     h, w = _sensor_size(shape, "shape")
     if isinstance(num_channels, bool) or not isinstance(num_channels, (int, np.integer)) or num_channels < 1:

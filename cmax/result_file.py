@@ -41,7 +41,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from .atomic import commit_temp, discard_temp, make_temp, require_free
+from .atomic import commit_temp, discard_temp, make_temp, require_free, sweep_once
 
 __all__ = [
     "FORMAT_NAME",
@@ -213,7 +213,10 @@ class ResultWriter:
                 raise ResultFileError(f"extra array name {name!r} is reserved or invalid")
             self.extra_specs[name] = (tuple(int(s) for s in shape), np.dtype(dtype))
         self._written = np.zeros(k, dtype=bool)
-        # (uncompressed: lzf saves little on float flows; HDF5 can crash the process on a full disk)
+        # (uncompressed: lzf saves little on float flows; HDF5 can crash the process on a full disk); the room a
+        # killed run's temporaries took is free again first
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        sweep_once(self.path.parent)
         require_free(self.path, k * (2 * h * w * 4 + sum(int(np.prod(shape)) * dt.itemsize
                                                          for shape, dt in self.extra_specs.values())),
                      "the result file (uncompressed)")

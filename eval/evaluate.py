@@ -96,13 +96,14 @@ import math
 import os
 import re
 import shutil
+import tempfile
 import warnings
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
-from cmax.atomic import write_text_atomic
+from cmax.atomic import temp_prefix, write_text_atomic
 from cmax.events import EventsError
 from cmax.mvsec import MvsecData, MvsecFormatError
 from cmax.result_file import ResultFileError, inverse_depth_is_metric, read_result, read_window_flow
@@ -753,6 +754,49 @@ def _warn_outside_flow_region(attrs: dict, region: np.ndarray, protocol: str) ->
                       "--full-sensor)", stacklevel=3)
 
 
+def _evaluate_extras_and_draw(inp: _Inputs, metrics: dict, records: list, by_k: dict, eligible: list, sec,
+                              protocol, outdoor: bool, stage: Path, figures: int, sequence: str, method: str,
+                              dt: int, time_tol_s: float) -> list[str]:
+    """Depth and egomotion scores into ``metrics``; the figures drawn under ``stage`` (paths relative to it,
+    ``figures/...``): the window figures first, then depth and trajectory."""
+    fig_paths: list[str] = []
+    depth_key = next((key for key in ("depth_m", "inverse_depth") if key in inp.pred.extras), None)
+    if depth_key is not None:
+        # windows whose depth is scored although their flow and motion are not (a flag of their own)
+        depth_only = [r["k"] for r in records
+                      if r["status"] in {f"pred_not_ok: {s}" for s in DEPTH_ONLY_STATUSES}
+                      and (sec is None or (sec[0] <= r["t0_s"] and r["t1_s"] <= sec[1]))]
+        depth_ks = sorted(eligible + depth_only)
+        # the monocular solver's inverse depth has no metric scale: scored median-scaled, apart
+        align = depth_key == "inverse_depth" and not inverse_depth_is_metric(inp.pred.attrs)
+        d = _evaluate_depth(inp, depth_ks, depth_key, align)
+        if d is not None:
+            for name in ("depth", "depth_scale_aligned"):
+                if name in d:
+                    metrics[name] = d[name]
+            metrics["depth_details"] = {**d["details"], "n_depth_only_windows": len(depth_only)}
+            if figures > 0:
+                fig_paths += _depth_figures(inp, depth_ks, depth_key, stage, figures, sequence, method,
+                                            align)
+    if "angular_velocity_rad_per_s" in inp.pred.extras:
+        e = _evaluate_egomotion(inp, eligible)
+        if e is not None and "egomotion" in e:
+            metrics["egomotion"] = e["egomotion"]
+            gt_xyz, est_xyz, ts = _trajectory(e["trajectory"], time_tol_s)
+            if figures > 0 and gt_xyz.shape[0] >= 2:
+                from eval.figures import save_trajectory_figure
+
+                rel = Path("figures") / "trajectory.png"
+                save_trajectory_figure(stage / rel, gt_xyz, est_xyz, ts,
+                                       title=f"{method} on {sequence}")
+                fig_paths.append(str(rel))
+        elif e is not None:
+            metrics["rotation"] = e["rotation"]
+    if figures > 0:
+        fig_paths = _window_figures(inp, by_k, protocol, outdoor, stage, figures, sequence, method, dt) + fig_paths
+    return fig_paths
+
+
 def evaluate_flow(data_path, gt_path, pred_path, dt: int, protocol: str | FlowProtocol = "standard",
                   out_dir=None, method: str | None = None, sequence: str | None = None, resume: bool = False,
                   progress: bool = True, *, camera: str = "left", section: str = "auto", figures: int = 3,
@@ -867,52 +911,22 @@ def evaluate_flow(data_path, gt_path, pred_path, dt: int, protocol: str | FlowPr
                                 "file's frame windows; the data file's ranges were used"]
         # windows eligible for depth / egomotion: the prediction is ok and inside the section
         eligible = [r["k"] for r in records if not r["status"].startswith(("pred_not_ok", "outside_section"))]
-        if figures > 0:
-            # the figures about to be drawn replace the earlier evaluation's of the same names: its metrics.json
-            # goes first, so that an interrupted run never leaves it beside figures it did not draw (the
-            # windows are kept, a resume writes the new one)
-            (out_dir / "metrics.json").unlink(missing_ok=True)
-        fig_paths: list[str] = []
-        depth_key = next((key for key in ("depth_m", "inverse_depth") if key in inp.pred.extras), None)
-        if depth_key is not None:
-            # windows whose depth is scored although their flow and motion are not (a flag of their own)
-            depth_only = [r["k"] for r in records
-                          if r["status"] in {f"pred_not_ok: {s}" for s in DEPTH_ONLY_STATUSES}
-                          and (sec is None or (sec[0] <= r["t0_s"] and r["t1_s"] <= sec[1]))]
-            depth_ks = sorted(eligible + depth_only)
-            # the monocular solver's inverse depth has no metric scale: scored median-scaled, apart
-            align = depth_key == "inverse_depth" and not inverse_depth_is_metric(inp.pred.attrs)
-            d = _evaluate_depth(inp, depth_ks, depth_key, align)
-            if d is not None:
-                for name in ("depth", "depth_scale_aligned"):
-                    if name in d:
-                        metrics[name] = d[name]
-                metrics["depth_details"] = {**d["details"], "n_depth_only_windows": len(depth_only)}
-                if figures > 0:
-                    fig_paths += _depth_figures(inp, depth_ks, depth_key, out_dir, figures, sequence, method,
-                                                align)
-        if "angular_velocity_rad_per_s" in inp.pred.extras:
-            e = _evaluate_egomotion(inp, eligible)
-            if e is not None and "egomotion" in e:
-                metrics["egomotion"] = e["egomotion"]
-                gt_xyz, est_xyz, ts = _trajectory(e["trajectory"], time_tol_s)
-                if figures > 0 and gt_xyz.shape[0] >= 2:
-                    from eval.figures import save_trajectory_figure
-
-                    rel = Path("figures") / "trajectory.png"
-                    save_trajectory_figure(out_dir / rel, gt_xyz, est_xyz, ts,
-                                           title=f"{method} on {sequence}")
-                    fig_paths.append(str(rel))
-            elif e is not None:
-                metrics["rotation"] = e["rotation"]
-        if figures > 0:
-            fig_paths = _window_figures(inp, parts.records, protocol, outdoor, out_dir, figures, sequence,
-                                        method, dt) + fig_paths
-        metrics["figures"] = fig_paths
-        metrics["windows"] = records
-        path = out_dir / "metrics.json"
-        _write_json_atomic(path, metrics)
-        _drop_old_figures(out_dir, old_figures, fig_paths)
+        # the figures are drawn into a temporary folder and moved into place with the new metrics.json: an
+        # interrupted or failed drawing leaves the earlier evaluation whole, never beside figures it did not draw
+        stage = Path(tempfile.mkdtemp(prefix=temp_prefix("figures"), suffix=".tmp", dir=out_dir))
+        try:
+            metrics["figures"] = _evaluate_extras_and_draw(inp, metrics, records, parts.records, eligible, sec,
+                                                           protocol, outdoor, stage, figures, sequence, method, dt,
+                                                           time_tol_s)
+            metrics["windows"] = records
+            for rel in metrics["figures"]:
+                (out_dir / rel).parent.mkdir(parents=True, exist_ok=True)
+                os.replace(stage / rel, out_dir / rel)
+            path = out_dir / "metrics.json"
+            _write_json_atomic(path, metrics)
+        finally:
+            shutil.rmtree(stage, ignore_errors=True)
+        _drop_old_figures(out_dir, old_figures, metrics["figures"])
         result = json.loads(path.read_text())
         result["path"] = str(path)
         return result

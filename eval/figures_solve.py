@@ -32,7 +32,7 @@ def warped_event_image(events: Events, flow_px_per_s: np.ndarray | None, t_ref_s
                        sensor_size: tuple[int, int]) -> np.ndarray:
     """Image of warped events (H, W) float64: events moved to ``t_ref_s`` by the flow at their pixel.
 
-    ``flow_px_per_s`` (2, H, W) [px/s], or None for zero flow.
+    ``flow_px_per_s`` (2, H, W) [px/s], or None for zero flow; events at pixels where it is NaN are left out.
     """
     return splat(*_warped_points(events, flow_px_per_s, t_ref_s, sensor_size), sensor_size)[0]
 
@@ -58,6 +58,9 @@ def _warped_points(events: Events, flow_px_per_s, t_ref_s: float, sensor_size) -
         dt = events.t - float(t_ref_s)
         x = x - flow[0, row, col] * dt
         y = y - flow[1, row, col] * dt
+        keep = np.isfinite(x) & np.isfinite(y)  # a flow without a value (NaN) at some pixels: their events left out
+        if not keep.all():
+            x, y = x[keep], y[keep]
     return x, y
 
 

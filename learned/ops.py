@@ -331,7 +331,8 @@ def _check_inputs(x, y, tau, pol, u, v, offsets, height, width, tau_refs, eps):
 def _as_offsets(offsets, n: int, device) -> Tensor:
     if offsets is None:
         return torch.tensor([0, n], dtype=torch.int64, device=device)
-    given = torch.as_tensor(offsets, device=device).reshape(-1)
+    # (a list of floats through numpy: float64, where torch would round values over 2**24 to float32 first)
+    given = (offsets if isinstance(offsets, Tensor) else torch.as_tensor(np.asarray(offsets))).to(device).reshape(-1)
     if given.is_floating_point() or given.is_complex():
         whole = torch.isfinite(given) & (given == torch.round(given)) if given.is_floating_point() else None
         if whole is None or not bool(whole.all()):

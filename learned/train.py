@@ -72,6 +72,7 @@ import hashlib
 import json
 import math
 import os
+import pickle
 import random
 import signal
 import threading
@@ -365,6 +366,14 @@ KNOWN_FORMATS = {CHECKPOINT_FORMAT: ("flow-network", "flow"),
                  "cmax-egodepth-checkpoint-v1": ("egomotion + depth network", "egodepth")}
 
 
+def _checkpoint_globals() -> list:
+    """The classes besides tensors and plain values that :func:`train`'s checkpoints hold: numpy's RNG state
+    (an array of its dtype) and torch's version string."""
+    multiarray = (getattr(np, "_core", None) or np.core).multiarray
+    return [multiarray._reconstruct, np.ndarray, np.dtype, type(np.dtype(np.uint32)),
+            torch.torch_version.TorchVersion]
+
+
 def load_checkpoint(path: str | os.PathLike, expected_format: str = CHECKPOINT_FORMAT) -> dict:
     """Read a checkpoint written by :func:`train` (or, with its ``expected_format``, by
     :func:`learned.train_egodepth.train_egodepth`) on CPU. Raises :class:`CheckpointError` for a file
@@ -375,9 +384,17 @@ def load_checkpoint(path: str | os.PathLike, expected_format: str = CHECKPOINT_F
                 if path.is_dir() and (path / CHECKPOINT_NAME).is_file() else "")
         raise CheckpointError(f"{path}: no such checkpoint{hint}")
     try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+        # weights_only: a checkpoint from elsewhere cannot run code as it loads (a plain pickle can); the few
+        # classes a training checkpoint holds beside tensors (numpy's RNG state, torch's version string) allowed
+        with torch.serialization.safe_globals(_checkpoint_globals()):
+            ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # noqa: BLE001 - any unpickling failure means: not a usable checkpoint
-        raise CheckpointError(f"{path}: cannot read as a torch checkpoint ({type(exc).__name__}: {exc})") from exc
+        first = " ".join(str(exc).split())
+        if isinstance(exc, pickle.UnpicklingError) and "Unsupported global" in first:
+            first = first[first.index("Unsupported global"):].split(" was not an allowed global")[0]
+            raise CheckpointError(f"{path}: holds objects other than a cmax checkpoint's ({first}); not loaded, as "
+                                  "loading them could run code") from exc
+        raise CheckpointError(f"{path}: cannot read as a torch checkpoint ({type(exc).__name__}: {first})") from exc
     if not isinstance(ckpt, dict) or ckpt.get("format") != expected_format:
         found = ckpt.get("format") if isinstance(ckpt, dict) else type(ckpt).__name__
         what = KNOWN_FORMATS.get(expected_format, (expected_format, None))[0]
@@ -865,10 +882,10 @@ def _run_training(config, run_dir: Path, ckpt: dict | None, model: torch.nn.Modu
         loader = DataLoader(_AtEpoch(dataset), batch_sampler=batches, collate_fn=collate_fn,
                             num_workers=config.num_workers,
                             worker_init_fn=_ignore_sigint if config.num_workers > 0 else None,
-                            generator=torch.Generator().manual_seed(config.seed * 1_000_003 + epoch))
+                            generator=torch.Generator().manual_seed(config.seed * 1_000_003))
         dataset.set_epoch(epoch)
         for batch in loader:
-            if position >= batches_per_epoch:  # the sampler's next epoch
+            if position >= batches_per_epoch:  # (a checkpoint saved at an epoch's end before 2026-12-14)
                 epoch, position = epoch + 1, 0
                 scheduler.step()
                 dataset.set_epoch(epoch)
@@ -906,6 +923,10 @@ def _run_training(config, run_dir: Path, ckpt: dict | None, model: torch.nn.Modu
                     board.add_scalar(k, float(terms[k].detach()), step)
             bar.update(1)
             bar.set_postfix(loss=f"{value:.4g}", epoch=epoch)
+            if position >= batches_per_epoch:  # the epoch's last batch: the next epoch's state is what is saved
+                epoch, position = epoch + 1, 0
+                scheduler.step()
+                dataset.set_epoch(epoch)
             if interrupt["asked"]:
                 _save_checkpoint(ckpt_path, state())
                 raise KeyboardInterrupt
@@ -949,7 +970,9 @@ def _last_good(ckpt_path: Path) -> str:
     if not ckpt_path.exists():
         return "none written yet"
     try:
-        return f"{ckpt_path}, step {int(torch.load(ckpt_path, map_location='cpu', weights_only=False)['step'])}"
+        with torch.serialization.safe_globals(_checkpoint_globals()):
+            step = int(torch.load(ckpt_path, map_location="cpu", weights_only=True)["step"])
+        return f"{ckpt_path}, step {step}"
     except Exception:  # noqa: BLE001 - only for the message
         return str(ckpt_path)
 

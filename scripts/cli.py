@@ -1217,6 +1217,16 @@ _INTERRUPTED = {
 _DISK_FULL = {errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC)}
 
 
+def _disk_full_kept(args) -> str:
+    """What a command stopped by a full disk left: as after an interrupt, but a training run keeps its last
+    periodic checkpoint (not one of the step under way)."""
+    if args.command == "train":
+        if not (Path(args.out) / "checkpoint.pt").is_file():
+            return "no checkpoint was written yet: run again without --resume"
+        return "the run's last checkpoint is kept, run again with --resume to continue from it"
+    return _interrupted(args)
+
+
 def _interrupted(args) -> str:
     """What the interrupted command left (:data:`_INTERRUPTED`; a run stopped before its first checkpoint
     has none to resume)."""
@@ -1254,8 +1264,8 @@ def main(argv: list[str] | None = None, *, nested: bool = False) -> int:
         return 141  # 128 + SIGPIPE, the shell's status for a process killed by a broken pipe
     except (CliError, *_INPUT_ERRORS) as exc:
         message = " ".join(str(exc).split()) or type(exc).__name__
-        if isinstance(exc, OSError) and exc.errno in _DISK_FULL:
-            message += f" (not enough disk space); {_interrupted(args)}, once there is room"
+        if isinstance(exc, OSError) and exc.errno in _DISK_FULL and not nested:  # (a demo step: the demo's words)
+            message += f" (not enough disk space); {_disk_full_kept(args)}, once there is room"
         print(f"cmax: error: {message}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

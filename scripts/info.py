@@ -152,7 +152,12 @@ def _calibration(path: Path) -> dict:
 
 
 def _evaluation(path: Path) -> dict:
-    m = json.loads((path / "metrics.json").read_text())
+    try:
+        m = json.loads((path / "metrics.json").read_text(encoding="utf-8"))
+    except ValueError as exc:
+        raise InfoError(f"{path / 'metrics.json'}: not JSON ({exc})") from exc
+    if not isinstance(m, dict):
+        raise InfoError(f"{path / 'metrics.json'}: not an evaluation (a JSON {type(m).__name__}, not an object)")
     plain = {k: v for k, v in m.get("sequence_metrics", {}).items() if not isinstance(v, (dict, list))}
     out = {"kind": "evaluation", "method": m.get("method"), "sequence": m.get("sequence"), "dt": m.get("dt"),
            "protocol": m["protocol"].get("name") if isinstance(m.get("protocol"), dict) else m.get("protocol"),
@@ -241,7 +246,9 @@ def format_info(facts: dict) -> list[str]:
         lines = [f"{path}: MVSEC ground truth (davis/left)"]
         for key, e in facts["keys"].items():
             lines.append(f"  {key}: {' x '.join(map(str, e['shape']))}{_seconds(e)}")
-        return lines or [f"{path}: MVSEC ground truth (davis/left), none of {[k for k, _ in _GT_KEYS]}"]
+        if not facts["keys"]:
+            lines.append(f"  none of {', '.join(k for k, _ in _GT_KEYS)}")
+        return lines
     if kind == "result":
         flagged = ", ".join(f"{k} {v}" for k, v in sorted(facts["flagged"].items()))
         lines = [f"{path}: result file, method {facts['method']}",
@@ -284,15 +291,18 @@ def format_info(facts: dict) -> list[str]:
                          + (f", baseline {e['baseline_m']:.4f} m" if e.get("baseline_m") is not None else ""))
         return lines
     if kind == "evaluation":
+        def value(v):
+            return "n/a" if v is None else f"{v:.4g}" if isinstance(v, float) else str(v)
+
         def fmt(d):
-            return ", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in d.items())
+            return ", ".join(f"{k} {value(v)}" for k, v in d.items())
 
         lines = [f"{path}: evaluation of {facts['method']} on {facts['sequence']} (dt = {facts['dt']}, protocol "
                  f"{facts['protocol']}; {facts['pred']})", f"  flow: {fmt(facts['sequence_metrics'])}"]
         if "egomotion" in facts:
             lines.append(f"  egomotion: {fmt(facts['egomotion'])}")
         if "depth_error_m" in facts:
-            at = ", ".join(f"{k} m {v:.4g}" for k, v in facts["depth_error_m"].items())
+            at = ", ".join(f"{k} m {value(v)}" for k, v in facts["depth_error_m"].items())
             lines.append(f"  depth error (m) at {at}")
         return lines
     raise InfoError(f"{path}: unknown kind {kind!r}")

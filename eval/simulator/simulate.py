@@ -457,7 +457,7 @@ def write_result(result: SimResult, out_dir, name: str) -> dict:
     import shutil
     import tempfile
 
-    from cmax.atomic import remove_stale_temps, require_free
+    from cmax.atomic import remove_stale_temps, require_free, temp_prefix
 
     final = Path(out_dir)
     final.mkdir(parents=True, exist_ok=True)
@@ -465,7 +465,7 @@ def write_result(result: SimResult, out_dir, name: str) -> dict:
     # the events as written (float64 x, y, t, p): the least the files take (the frames and GT are compressed);
     # HDF5 can crash the process on a full disk, so it is checked first
     require_free(final / name, sum(32 * len(ev) for ev in result.events.values()), "the simulated sequence")
-    tmp = Path(tempfile.mkdtemp(prefix=f".{name}.{os.getpid()}.", suffix=".tmp", dir=final))
+    tmp = Path(tempfile.mkdtemp(prefix=temp_prefix(name), suffix=".tmp", dir=final))
     try:
         paths = _write_result_files(result, tmp, name)
         keys = ("data", "gt", "calib_dir")

@@ -42,23 +42,34 @@ def _dead_pid() -> int:
 
 def test_temporaries_of_killed_writers_are_removed_by_the_next_write(tmp_path):
     import cmax.atomic as atomic
+    from cmax.atomic import host_tag
 
-    dead = _dead_pid()
+    dead, me, tag = _dead_pid(), os.getpid(), host_tag()
     folder = tmp_path / "figures"
     folder.mkdir()
-    (folder / f".window_00001.png.{dead}.k3j_x9qz.tmp").write_bytes(b"half a figure")
-    (folder / f".r.h5.{dead}.abcdefgh.tmp").write_bytes(b"half a result")
-    (folder / f".sim.{dead}.abcdefgh.tmp").mkdir()  # a temporary folder (cmax simulate's)
-    (folder / f".r.h5.{os.getpid()}.abcdefgh.tmp").write_bytes(b"this process's own, being written")
-    (folder / f".r.h5.{os.getppid()}.abcdefgh.tmp").write_bytes(b"a running process's")
-    (folder / ".notes.tmp").write_text("not a temporary of ours")
-    (folder / "old.png").write_bytes(b"a finished figure")
+    stale = [f".window_00001.png.{dead}-{tag}.k3j_x9qz.tmp", f".r.h5.{dead}-{tag}.abcdefgh.tmp"]
+    for name in stale:
+        (folder / name).write_bytes(b"half written")
+    (folder / f".sim.{dead}-{tag}.abcdefgh.tmp").mkdir()  # a temporary folder (cmax simulate's)
+    (folder / f".sim.{dead}-{tag}.abcdefgh.tmp" / "data.hdf5").write_bytes(b"")
+    kept = [f".r.h5.{me}-{tag}.abcdefgh.tmp",  # this process's own, being written
+            f".r.h5.{os.getppid()}-{tag}.abcdefgh.tmp",  # a running process's
+            f".r.h5.{dead}-000000.abcdefgh.tmp",  # another machine's (a shared file system): its pid means nothing
+            f".r.h5.{dead}-{tag}.abc.tmp",  # not a name of ours
+            f".r.h5.{dead}.abcdefgh.tmp", ".notes.tmp", "old.png"]
+    for name in kept:
+        (folder / name).write_bytes(b"")
+    recent = f".x.h5.{dead}-{tag}.abcdefgh.tmp"  # a dead pid, but written a moment ago: kept a while
+    (folder / recent).write_bytes(b"")
+    for entry in folder.iterdir():
+        if entry.name != recent:
+            os.utime(entry, (0, 0))
+    os.utime(folder / f".sim.{dead}-{tag}.abcdefgh.tmp" / "data.hdf5", (0, 0))
     atomic._SWEPT.clear()
     write_text_atomic(folder / "window_00001.png", "new")
-    assert sorted(p.name for p in folder.iterdir()) == sorted([
-        f".r.h5.{os.getpid()}.abcdefgh.tmp", f".r.h5.{os.getppid()}.abcdefgh.tmp", ".notes.tmp", "old.png",
-        "window_00001.png"])
+    assert sorted(p.name for p in folder.iterdir()) == sorted(kept + [recent, "window_00001.png"])
     # once per folder and process: a later write does not list the folder again
-    (folder / f".x.{dead}.abcdefgh.tmp").write_bytes(b"")
+    (folder / stale[0]).write_bytes(b"")
+    os.utime(folder / stale[0], (0, 0))
     write_text_atomic(folder / "other.json", "{}")
-    assert (folder / f".x.{dead}.abcdefgh.tmp").exists()
+    assert (folder / stale[0]).exists()

@@ -85,6 +85,14 @@ def fake_solver(
     )
 
 
+def _dead_pid() -> int:
+    import subprocess
+
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    child.wait()
+    return child.pid  # reaped: no process has it now
+
+
 def _calls(log) -> list[float]:
     return [float(s) for s in log.read_text().split()] if log.exists() else []
 
@@ -246,11 +254,18 @@ def test_a_run_the_disk_cannot_hold_is_refused_before_the_first_window(tmp_path,
         return real(path)._replace(free=free["bytes"])
 
     monkeypatch.setattr(atomic.shutil, "disk_usage", usage)
+    # a killed run's temporary result beside it: removed before the free space is looked at
+    out.parent.mkdir()
+    stale = out.parent / f".r.h5.{_dead_pid()}-{atomic.host_tag()}.abcdefgh.tmp"
+    stale.write_bytes(b"a killed assembly's")
+    os.utime(stale, (0, 0))
+    atomic._SWEPT.clear()
     with pytest.raises(DriverError, match=r"10 windows to solve and a result of 10 need at least 0.000492 GB for "
                                           r"the part files in .*r.h5.parts and the result \(a 48 x 64 dense flow "
                                           r"each\), but the disk has 0.000467 GB free"):
         run_windows(fake_solver, source, windows, out, progress=False)
     assert not parts_dir_for(out).exists() and not out.exists()  # nothing started, nothing to clear
+    assert not stale.exists()
     # a resume needs room for the windows not done yet (and the result)
     with pytest.raises(KeyboardInterrupt):
         free["bytes"] = real(tmp_path).free

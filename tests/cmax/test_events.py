@@ -191,6 +191,9 @@ def test_windows_by_time():
     late = E.from_arrays(np.zeros(2), np.zeros(2), np.array([1e6, 1e6 + 1.0]), np.ones(2))
     with pytest.raises(EventsError, match="below the resolution of the events' times"):
         late.windows_by_time(1e-12)  # 1e6 + 1e-12 == 1e6 in float64
+    across = E.from_arrays(np.zeros(2), np.zeros(2), np.array([2.0**30 - 0.2, 2.0**30 + 0.2]), np.ones(2))
+    with pytest.raises(EventsError, match=r"below the resolution .* at t = 1073741824.2"):
+        across.windows_by_time(1.5e-7)  # fine at the start, but windows of equal bounds past 2**30
 
 
 @pytest.mark.parametrize("seed", range(6))

@@ -179,6 +179,14 @@ def test_warped_event_contrast_rises_at_the_true_flow():
     assert warped_event_contrast(events, flow, 0.0, (H, W)) > 1.25 * zero  # measured 1.40x
     assert warped_event_contrast(events, -flow, 0.0, (H, W)) < zero
     np.testing.assert_allclose(warped_event_image(events, flow, 0.0, (H, W)).sum(), t.size)
+    # a flow without values (NaN) at some pixels: their events are left out, the others drawn as before
+    holes = flow.copy()
+    holes[:, :, : W // 2] = np.nan
+    left = x < W // 2 - 0.5
+    rest = from_arrays(x[~left], y[~left], t[~left], np.ones(int((~left).sum())), (H, W))
+    np.testing.assert_array_equal(warped_event_image(events, holes, 0.0, (H, W)),
+                                  warped_event_image(rest, flow, 0.0, (H, W)))
+    assert warped_event_contrast(events, holes, 0.0, (H, W)) == warped_event_contrast(rest, flow, 0.0, (H, W))
 
 
 def _result_of(flows, status, i0, i1, t0, t1, shape):

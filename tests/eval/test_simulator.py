@@ -309,15 +309,19 @@ def test_write_and_read_back(tmp_path, monkeypatch):
     assert {p.name: p.read_bytes() for p in (paths["data"], paths["gt"], paths["camchain"])} == before
     assert sorted(p.name for p in (tmp_path / "a").iterdir()) == ["drv_calib", "drv_data.hdf5", "drv_gt.hdf5"]
     # the temporary folder of a killed run is removed by the next write; a running process's is kept
-    (tmp_path / "a" / ".drv.999999999.abc.tmp").mkdir()
-    (tmp_path / "a" / f".drv.{os.getpid()}.abc.tmp").mkdir()
+    from cmax.atomic import host_tag
+
+    dead = tmp_path / "a" / f".drv.999999999-{host_tag()}.abcd1234.tmp"
+    dead.mkdir()
+    os.utime(dead, (0, 0))  # untouched for long
+    (tmp_path / "a" / f".drv.{os.getpid()}-{host_tag()}.abcd1234.tmp").mkdir()
     # and a successful one replaces all three (the calibration folder too)
     (paths["calib_dir"] / "stale.txt").write_text("x")
     again = write_result(mem, tmp_path / "a", "drv")
     assert again["camchain"].read_bytes() == before[paths["camchain"].name]
     assert not (again["calib_dir"] / "stale.txt").exists()
-    assert sorted(p.name for p in (tmp_path / "a").iterdir()) == [f".drv.{os.getpid()}.abc.tmp", "drv_calib",
-                                                                   "drv_data.hdf5", "drv_gt.hdf5"]
+    assert sorted(p.name for p in (tmp_path / "a").iterdir()) == [f".drv.{os.getpid()}-{host_tag()}.abcd1234.tmp",
+                                                                   "drv_calib", "drv_data.hdf5", "drv_gt.hdf5"]
 
 
 def test_flashing_light_makes_120hz_events():

@@ -252,6 +252,8 @@ def test_bad_input():
     with pytest.raises(ValueError, match="offsets must be whole numbers of events"):
         batched_timestamp_loss_op(x, y, tau, pol, u, v, [0, 4.5, 10], H, W)  # was truncated to 4
     with pytest.raises(ValueError, match="offsets must be whole numbers of events"):
+        batched_timestamp_loss_op(x, y, tau, pol, u, v, [0, 16777217.5, 2e7], H, W)  # not rounded first
+    with pytest.raises(ValueError, match="offsets must be whole numbers of events"):
         batched_timestamp_loss_op(x, y, tau, pol, u, v, torch.tensor([0.0, float("nan"), 10.0]), H, W)
     whole = batched_timestamp_loss_op(x, y, tau, pol, u, v, torch.tensor([0.0, 4.0, 10.0]), H, W)
     assert torch.equal(whole, batched_timestamp_loss_op(x, y, tau, pol, u, v, [0, 4, 10], H, W))

@@ -81,11 +81,12 @@ def test_training_moves_every_weight_from_its_seeded_start(straight):
     assert [k for k in params if torch.equal(init[k], trained[k])] == []
 
 
-def test_resume_matches_an_uninterrupted_run(straight, sim_file, tmp_path):
+@pytest.mark.parametrize("at", [3, 5])  # mid-epoch, and at the end of the first epoch (5 batches)
+def test_resume_matches_an_uninterrupted_run(straight, sim_file, tmp_path, at):
     summary, run = straight
-    first = train(dataclasses.replace(CFG, steps=3), sim_file, tmp_path, progress=False)
+    first = train(dataclasses.replace(CFG, steps=at), sim_file, tmp_path, progress=False)
     second = train(CFG, sim_file, tmp_path, resume=True, progress=False)
-    assert second["start_step"] == 3
+    assert second["start_step"] == at
     assert first["losses"] + second["losses"] == summary["losses"]
     assert _same_weights(run / "checkpoint.pt", tmp_path / "checkpoint.pt")
     assert _rows(tmp_path / "metrics.csv") == _rows(run / "metrics.csv")
@@ -235,6 +236,27 @@ def test_resume_without_checkpoint_and_bad_files(sim_file, tmp_path):
         load_checkpoint(tmp_path / "other.pt")
     with pytest.raises(ValueError, match="fewer than one batch"):
         train(dataclasses.replace(CFG, num_events=3000, batch_size=4), sim_file, tmp_path / "r", progress=False)
+
+
+
+class _RunsCode:
+    """A pickled object that runs a command as it is loaded (what a plain pickle of a checkpoint allows)."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (shutil.copyfile, (__file__, self.marker))
+
+
+def test_a_checkpoint_that_would_run_code_is_not_loaded(tmp_path):
+    marker = tmp_path / "ran.txt"
+    torch.save({"format": train_mod.CHECKPOINT_FORMAT, "model": {}, "arch": {}, "config": {}, "step": 1,
+                "payload": _RunsCode(marker)}, tmp_path / "evil.pt")
+    with pytest.raises(CheckpointError, match=r"evil.pt: holds objects other than a cmax checkpoint's \(Unsupported "
+                                              r"global: GLOBAL shutil.copyfile\); not loaded"):
+        load_checkpoint(tmp_path / "evil.pt")
+    assert not marker.exists()
 
 
 def test_config_from_toml(tmp_path):

@@ -111,7 +111,7 @@ def test_an_earlier_evaluation_of_other_inputs_is_kept_unless_overwrite(evaluate
     assert rc == 2 and "exclude each other" in err
 
 
-def test_an_overwrite_stopped_while_drawing_leaves_no_earlier_metrics_beside_new_figures(evaluated, tmp_path,
+def test_an_overwrite_stopped_while_drawing_keeps_the_earlier_evaluation_whole(evaluated, tmp_path,
                                                                                            capsys, monkeypatch):
     import eval.evaluate as ev
 
@@ -126,10 +126,15 @@ def test_an_overwrite_stopped_while_drawing_leaves_no_earlier_metrics_beside_new
         real(*a, **k)  # the new figures are drawn over the earlier ones ...
         raise KeyboardInterrupt  # ... and the run stops before its metrics.json
 
+    before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    figures = {p.name: p.read_bytes() for p in (out / "figures").iterdir()}
     monkeypatch.setattr(ev, "_window_figures", stopped)
     rc, _, err = cli(capsys, *args, "--overwrite")
     assert rc == 130 and "run again with --resume" in err
-    assert not (out / "metrics.json").exists()  # not the earlier evaluation's, beside the new figures
+    # the earlier evaluation is whole: its metrics.json and its own figures, nothing drawn over them
+    assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
+    assert {p.name: p.read_bytes() for p in (out / "figures").iterdir()} == figures
+    assert not [p for p in out.iterdir() if p.name.endswith(".tmp")]  # no drawing folder left behind
     monkeypatch.setattr(ev, "_window_figures", real)
     rc, stdout, err = cli(capsys, *args, "--resume")
     assert rc == 0 and "AEE 0.000 px" in stdout, err

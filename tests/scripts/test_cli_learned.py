@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -118,6 +119,33 @@ def test_interrupt_messages_say_what_each_command_keeps(sim, tmp_path, capsys, m
     rc, _, err = cli(capsys, "predict", "--checkpoint", tmp_path / "c.pt", "--data", sim["data"], "--dt", 1,
                      "--out", tmp_path / "p.h5", "--no-progress")
     assert rc == 130 and "finished windows are kept, run again with --resume" in err
+
+
+def test_a_full_disk_in_training_says_the_last_checkpoint_is_kept(sim, tmp_path, capsys, monkeypatch):
+    import errno
+
+    import learned.train
+
+    def full(config, data, run_dir, **kwargs):  # a run that wrote a periodic checkpoint, then met a full disk
+        if "later" in str(run_dir):
+            (Path(run_dir) / "checkpoint.pt").write_bytes(b"a checkpoint")
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(learned.train, "train", full)
+    args = ["train", "--data", str(sim["data"]), "--no-progress", "--out"]
+    rc, _, err = cli(capsys, *args, tmp_path / "early")
+    assert rc == 2 and err.strip() == ("cmax: error: [Errno 28] No space left on device (not enough disk space); no "
+                                       "checkpoint was written yet: run again without --resume, once there is room")
+    (tmp_path / "later").mkdir()
+    rc, _, err = cli(capsys, *args, tmp_path / "later")
+    assert rc == 2 and err.strip() == ("cmax: error: [Errno 28] No space left on device (not enough disk space); the "
+                                       "run's last checkpoint is kept, run again with --resume to continue from it, "
+                                       "once there is room")
+    # as a step of another command (the demo), the step's own advice is left out
+    from scripts.cli import main
+
+    assert main([*args, str(tmp_path / "nested")], nested=True) == 2
+    assert capsys.readouterr().err.strip() == "cmax: error: [Errno 28] No space left on device"
 
 
 def test_bad_input(sim, tmp_path, capsys):

@@ -58,6 +58,19 @@ def test_json_is_strict_and_matches_the_files(files, capsys):
     assert gt["kind"] == "mvsec_gt" and set(gt["keys"]) >= {"flow_dist"}
 
 
+def test_an_evaluation_without_some_figures(files, tmp_path, capsys):
+    import shutil
+
+    ev = tmp_path / "ev"
+    shutil.copytree(files["eval"], ev)
+    m = json.loads((ev / "metrics.json").read_text())
+    m["depth"] = {"10": None, "20": 0.5}  # no GT depth below 10 m: null, as evaluate writes NaN
+    (ev / "metrics.json").write_text(json.dumps(m))
+    rc, out, err = cli(capsys, ev)
+    assert rc == 0, err
+    assert "  depth error (m) at 10 m n/a, 20 m 0.5" in out
+
+
 def test_checkpoints_and_calibration(capsys):
     rc, out, err = cli(capsys, ROOT / "learned" / "checkpoints" / "flownet_quarter_sim.pt",
                        ROOT / "learned" / "checkpoints" / "egodepth_quarter_sim.pt")
@@ -96,6 +109,10 @@ def test_paths_it_does_not_know(files, tmp_path, capsys):
     (tmp_path / "empty").mkdir()
     rc, _, err = cli(capsys, tmp_path / "empty")
     assert rc == 2 and "a folder without metrics.json" in err
+    (tmp_path / "ev").mkdir()
+    (tmp_path / "ev" / "metrics.json").write_text("[1, 2]")
+    rc, _, err = cli(capsys, tmp_path / "ev")
+    assert rc == 2 and "metrics.json: not an evaluation (a JSON list, not an object)" in err
     (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
     rc, _, err = cli(capsys, tmp_path / "bad.pt")
     assert rc == 2 and "bad.pt: cannot read as a torch checkpoint" in err
