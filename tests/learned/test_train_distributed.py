@@ -13,7 +13,8 @@ import torch.multiprocessing as mp
 from eval.simulator import simulate
 from learned.train import TrainConfig, distributed_rank_world, load_checkpoint, train
 
-CFG = TrainConfig(num_events=600, crop=(32, 64), num_bins=5, batch_size=1, steps=3, checkpoint_every=3,
+# 10 samples: 5 steps an epoch for 2 processes of batch 1, so 7 steps cross an epoch (and the rate's decay)
+CFG = TrainConfig(num_events=600, crop=(32, 64), num_bins=5, batch_size=1, steps=7, checkpoint_every=7,
                   lr=1e-3, lr_decay=0.5, lr_decay_epochs=1, seed=3, random_crop=True, random_start=True)
 
 
@@ -38,19 +39,30 @@ def test_two_processes_match_one_process_with_the_combined_batch(tmp_path):
     a = load_checkpoint(run / "checkpoint.pt")
     b = load_checkpoint(tmp_path / "single" / "checkpoint.pt")
     c = load_checkpoint(tmp_path / "half" / "checkpoint.pt")
-    assert a["step"] == b["step"] == c["step"] == 3
+    assert a["step"] == b["step"] == c["step"] == 7
+    assert (a["epoch"], a["position"]) == (b["epoch"], b["position"]) == (1, 2)
 
     def gap(x, y):  # mean absolute weight difference
         diffs = torch.cat([(x["model"][k] - y["model"][k]).abs().flatten() for k in x["model"]])
         return float(diffs.mean())
 
     # Adam turns float-rounding differences of near-zero gradients into weight differences of up to the
-    # learning rate on a few elements, so the check is on the mean: the 2-process run sits far closer to
-    # the combined batch than a run on another batch does
-    assert gap(a, b) < 0.05 * gap(c, b)
+    # learning rate on a few elements, and they grow step by step, so the check is on the mean: the
+    # 2-process run sits far closer to the combined batch than a run on another batch does (measured
+    # 0.14 of it after 7 steps, under 0.05 after 3)
+    assert gap(a, b) < 0.25 * gap(c, b)
+    # each step's loss: the processes' mean is the combined batch's, up to the same growing rounding
+    # (measured 2e-7 at step 1 to 1.3e-2 at step 7; consecutive steps' losses differ by 0.09 to 0.64)
+    losses = [[float(row.split(",")[3]) for row in (folder / "metrics.csv").read_text().splitlines()[1:]]
+              for folder in (run, run / "rank1", tmp_path / "single")]
+    gaps = [abs((x + y) / 2 - z) for x, y, z in zip(*losses, strict=True)]
+    assert max(gaps[:3]) < 1e-4 and max(gaps) < 0.05
     moved = sum(float((a["model"][k] - load_checkpoint(run / "rank1" / "checkpoint.pt")["model"][k]).abs().max())
                 for k in a["model"])
     assert moved == 0.0  # the processes hold the same weights
-    assert (run / "metrics.csv").is_file() and (run / "rank1" / "metrics.csv").is_file()
-    assert single["steps"] == half["steps"] == 3
+    epochs_lrs = [[row.split(",")[1:3] for row in (folder / "metrics.csv").read_text().splitlines()[1:]]
+                  for folder in (run, run / "rank1", tmp_path / "single")]
+    assert epochs_lrs[0] == epochs_lrs[1] == epochs_lrs[2]  # every process in the same epoch, at the same rate
+    assert [e for e, _ in epochs_lrs[0]] == ["0"] * 5 + ["1"] * 2
+    assert single["steps"] == half["steps"] == 7
     assert distributed_rank_world() == (0, 1)
