@@ -143,7 +143,7 @@ def require_free(path: str | os.PathLike, nbytes: int, what: str) -> None:
     write that HDF5 or torch would fail badly (a crash, or an error that names no file) on a full disk."""
     free = free_bytes(path)
     if free is not None and nbytes > free:
-        raise OSError(errno.ENOSPC, f"{path}: {what} needs about {nbytes / 1e9:.3g} GB, but its disk has "
+        raise OSError(errno.ENOSPC, f"{path}: {what} needs up to {nbytes / 1e9:.3g} GB, but its disk has "
                                     f"{free / 1e9:.3g} GB free")
 
 
@@ -184,6 +184,11 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     try:
         yield tmp
         commit_temp(tmp, path)
+    except OSError as exc:
+        discard_temp(tmp)
+        if exc.errno == errno.ENOSPC and not exc.filename and str(path) not in str(exc):  # (numpy's writes name none)
+            raise OSError(errno.ENOSPC, f"No space left on device writing {path}") from exc
+        raise
     except BaseException:
         discard_temp(tmp)
         raise

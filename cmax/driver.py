@@ -279,8 +279,22 @@ def solve_window(solver: Callable, source: EventSource, window: Window, sensor_s
         result = solver(events, t0_s, t1_s, tuple(sensor_size), **reference)
         return result_to_record(result, window, sensor_size, n)
     except Exception as exc:  # a bad window never stops the run
+        if _interrupted_inside(exc):
+            raise KeyboardInterrupt from exc
         status = _one_line(f"error: {type(exc).__name__}: {exc}")
         return _flagged(window, sensor_size, status, n, time.perf_counter() - start)
+
+
+def _interrupted_inside(exc: BaseException) -> bool:
+    """Whether ``exc`` carries a Ctrl-C: a KeyboardInterrupt that arrived inside a compiled kernel comes back
+    as the SystemError "returned a result with an exception set", with the interrupt as its context."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, KeyboardInterrupt):
+            return True
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return False
 
 
 # -- part files ---------------------------------------------------------------------------------------
@@ -528,8 +542,8 @@ def _check_space(parts: Path, n: int, total: int, sensor_size) -> None:
     if free is not None and need > free:
         raise DriverError(f"{n} windows to solve and a result of {total} need at least {need / 1e9:.3g} GB for "
                           f"the part files in {parts} and the result (a {sensor_size[0]} x {sensor_size[1]} "
-                          f"dense flow each), but the disk has {free / 1e9:.3g} GB free; use fewer or longer "
-                          "windows, or free space")
+                          f"dense flow each), but the disk has {free / 1e9:.3g} GB free; "
+                          + ("use fewer or longer windows, or free space" if n else "free space"))
 
 
 def _finish(out: Path, parts: Path, windows: list[Window], sensor_size, attrs: dict, keep_parts: bool,

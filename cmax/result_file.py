@@ -32,6 +32,7 @@ larger than memory can be assembled.
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import shutil
@@ -286,7 +287,13 @@ class ResultWriter:
             missing = np.flatnonzero(~self._written)
             self.abort()
             raise ResultFileError(f"{self.path}: windows {missing[:10].tolist()} were never written")
-        self._f.close()
+        try:
+            self._f.close()  # HDF5 writes what it cached: a full disk shows here
+        except Exception as exc:  # noqa: BLE001 - HDF5 reports a failed write as RuntimeError or OSError
+            self.abort()
+            if "errno = 28" in str(exc) or "No space left" in str(exc):
+                raise OSError(errno.ENOSPC, f"No space left on device writing {self.path}") from exc
+            raise
         commit_temp(self._tmp, self.path)
         self._tmp = None
         return self.path
@@ -295,7 +302,10 @@ class ResultWriter:
         """Drop the temporary file."""
         f = getattr(self, "_f", None)
         if f is not None and f.id.valid:
-            f.close()
+            try:
+                f.close()
+            except Exception:  # noqa: BLE001 - a file that failed to write: it is dropped all the same
+                pass
         discard_temp(self._tmp)
         self._tmp = None
 

@@ -120,7 +120,11 @@ def egodepth_baseline(like: SolveResult, stats: TrainingStatistics, camera: Pinh
     lin = np.where(ok[:, None], v[None, :], np.nan)
     depth = np.where(ok[:, None, None], np.float32(stats.mean_depth_m), np.float32(np.nan)) * np.ones(
         (k, h, w), np.float32)
-    attrs = {**like.attrs, "baseline_of": like.attrs.get("method"),
+    # the windows' settings are like's (source, windowing, camera); the units of arrays it has and this does
+    # not (the egomotion solvers' inverse depth) are not
+    kept = {key: value for key, value in like.attrs.items()
+            if key not in ("inverse_depth_unit", "relative_inverse_depth_unit")}
+    attrs = {**kept, "baseline_of": like.attrs.get("method"), "depth_unit": "m",
              "method": "constant-depth / mean-translation baseline",
              "baseline": {"mean_depth_m": stats.mean_depth_m, "mean_velocity_m_per_s": v.tolist(),
                           "n_depth_pixels": stats.n_depth_pixels, "n_pose_pairs": stats.n_pose_pairs},

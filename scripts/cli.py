@@ -352,6 +352,7 @@ def _check_solve_args(args) -> None:
         raise CliError("--resume and --overwrite exclude each other")
     if args.figure is not None and Path(args.figure).suffix.lower() != ".png":
         raise CliError(f"--figure must name a .png file, got {args.figure!r}")
+    _out_file(args.figure, "--figure", "solve.png")
     if Path(args.out).resolve() == Path(args.events).resolve():
         raise CliError("--out must not be the input file")
     _out_file(args.out)
@@ -1082,6 +1083,7 @@ def _add_demo(p: argparse.ArgumentParser) -> None:
 def _run_demo(args) -> int:
     from scripts.demo import DemoError, run_demo
 
+    _out_folder(args.out)
     try:
         run_demo(args.out, quick=args.quick, mvsec=args.mvsec, checkpoint=args.checkpoint, jobs=args.jobs,
                  progress=not args.no_progress, all_windows=args.all_windows, real=not args.no_real)
@@ -1158,13 +1160,16 @@ def _run_info(args) -> int:
 
     from scripts.info import describe, format_info, jsonable
 
-    for path in args.paths:
+    failed = 0
+    for path in args.paths:  # a path that cannot be described is said so, and the others still are
         try:
             facts = describe(path)
-        except (ValueError, KeyError) as exc:  # InfoError, and the readers' errors naming the file
-            raise CliError(str(exc)) from exc
+        except (ValueError, KeyError, OSError) as exc:  # InfoError, and the readers' errors naming the file
+            print(f"cmax: error: {' '.join(str(exc).split())}", file=sys.stderr, flush=True)
+            failed += 1
+            continue
         print(json.dumps(jsonable(facts)) if args.json else "\n".join(format_info(facts)), flush=True)
-    return 0
+    return 2 if failed else 0
 
 
 COMMANDS = [
@@ -1218,13 +1223,17 @@ _DISK_FULL = {errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC)}
 
 
 def _disk_full_kept(args) -> str:
-    """What a command stopped by a full disk left: as after an interrupt, but a training run keeps its last
-    periodic checkpoint (not one of the step under way)."""
+    """What a command stopped by a full disk left and how to go on: as after an interrupt, but a training run
+    keeps its last periodic checkpoint (not one of the step under way)."""
     if args.command == "train":
         if not (Path(args.out) / "checkpoint.pt").is_file():
-            return "no checkpoint was written yet: run again without --resume"
-        return "the run's last checkpoint is kept, run again with --resume to continue from it"
-    return _interrupted(args)
+            return "no checkpoint was written yet: run again without --resume once there is room"
+        return "the run's last checkpoint is kept, run again with --resume once there is room to continue from it"
+    if args.command in ("solve", "evaluate", "predict"):
+        return "finished windows are kept, run again with --resume once there is room to continue"
+    if args.command == "demo":
+        return "the simulated sequences finished so far are cached; rerun once there is room"
+    return "nothing was written; run again once there is room"
 
 
 def _interrupted(args) -> str:
@@ -1265,7 +1274,7 @@ def main(argv: list[str] | None = None, *, nested: bool = False) -> int:
     except (CliError, *_INPUT_ERRORS) as exc:
         message = " ".join(str(exc).split()) or type(exc).__name__
         if isinstance(exc, OSError) and exc.errno in _DISK_FULL and not nested:  # (a demo step: the demo's words)
-            message += f" (not enough disk space); {_disk_full_kept(args)}, once there is room"
+            message += f" (not enough disk space); {_disk_full_kept(args)}"
         print(f"cmax: error: {message}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -100,7 +100,7 @@ def _result(path: Path) -> dict:
            "sensor_size": list(r.sensor_size), "ok": s["ok"], "flagged": s["status_counts"],
            "mean_loss_reduction": s["mean_loss_reduction"], "mean_seconds": s["mean_seconds"],
            "extras": {k: list(np.shape(v)) for k, v in r.extras.items()},
-           "settings": sorted(r.attrs)}
+           "settings": {k: r.attrs[k] for k in sorted(r.attrs)}}
     if len(r):
         out.update(first_s=float(r.t0_s[0]), last_s=float(r.t1_s[-1]))
     for key in ("linear_velocity_unit", "inverse_depth_unit", "checkpoint"):
@@ -166,7 +166,29 @@ def _evaluation(path: Path) -> dict:
         out["egomotion"] = {k: v for k, v in m["egomotion"].items() if k in ("arpe_deg", "arre_rad", "n_windows")}
     if isinstance(m.get("depth"), dict):
         out["depth_error_m"] = dict(m["depth"])
+    if isinstance(m.get("depth_scale_aligned"), dict):  # a monocular depth, scored median-scaled
+        out["depth_error_scale_aligned_m"] = dict(m["depth_scale_aligned"])
     return out
+
+
+def _lines(path: Path) -> int:
+    try:
+        with open(path, "rb") as fh:
+            return sum(1 for line in fh if line.strip())
+    except OSError:
+        return 0
+
+
+def _parts(path: Path) -> dict:
+    """An unfinished ``cmax solve`` / ``predict`` run: its windows and how many are done."""
+    try:
+        manifest = json.loads((path / "manifest.json").read_text(encoding="utf-8"))
+    except ValueError as exc:
+        raise InfoError(f"{path / 'manifest.json'}: not JSON ({exc})") from exc
+    windows = manifest.get("windows") if isinstance(manifest, dict) else None
+    return {"kind": "unfinished_run", "windows": len(windows) if isinstance(windows, list) else None,
+            "windows_done": sum(1 for _ in path.glob("[0-9]*.npz")),
+            "method": (manifest.get("attrs") or {}).get("method") if isinstance(manifest, dict) else None}
 
 
 def describe(path: str | os.PathLike) -> dict:
@@ -183,9 +205,17 @@ def describe(path: str | os.PathLike) -> dict:
                      "files": sorted(p.name for p in path.iterdir())}
         elif any(path.glob("*camchain*.yaml")):
             facts = _calibration(path)
+        elif (path / "manifest.json").is_file() and path.name.endswith(".parts"):
+            facts = _parts(path)
+        elif (path / ".evaluate_parts").is_dir():
+            done = _lines(path / ".evaluate_parts" / "windows.jsonl")
+            facts = {"kind": "unfinished_evaluation", "windows_done": done}
+        elif any(path.glob("*_data.hdf5")):
+            names = sorted(p.name[:-len("_data.hdf5")] for p in path.glob("*_data.hdf5"))
+            facts = {"kind": "sequences", "sequences": names}
         else:
-            raise InfoError(f"{path}: a folder without metrics.json (evaluation), checkpoint.pt (training run) "
-                            "or a camchain yaml (calibration)")
+            raise InfoError(f"{path}: a folder without metrics.json (evaluation), checkpoint.pt (training run), a "
+                            "camchain yaml (calibration), part files (an unfinished run) or *_data.hdf5 sequences")
     elif path.suffix.lower() == ".npz":
         facts = _events_npz(path)
     elif path.suffix.lower() in (".pt", ".pth"):
@@ -266,7 +296,9 @@ def format_info(facts: dict) -> list[str]:
         for key in ("linear_velocity_unit", "inverse_depth_unit", "checkpoint"):
             if key in facts:
                 lines.append(f"  {key}: {facts[key]}")
-        lines.append(f"  settings: {', '.join(facts['settings'])}")
+        plain = [f"{k} = {v}" for k, v in facts["settings"].items() if not isinstance(v, (dict, list))]
+        nested = [f"{k} ({len(v)} entries)" for k, v in facts["settings"].items() if isinstance(v, (dict, list))]
+        lines.append(f"  settings: {', '.join(plain + nested)}")
         return lines
     if kind in ("checkpoint", "training_run"):
         c = facts if kind == "checkpoint" else facts["checkpoint"]
@@ -304,5 +336,16 @@ def format_info(facts: dict) -> list[str]:
         if "depth_error_m" in facts:
             at = ", ".join(f"{k} m {value(v)}" for k, v in facts["depth_error_m"].items())
             lines.append(f"  depth error (m) at {at}")
+        if "depth_error_scale_aligned_m" in facts:
+            at = ", ".join(f"{k} m {value(v)}" for k, v in facts["depth_error_scale_aligned_m"].items())
+            lines.append(f"  depth error, median-scaled (m) at {at}")
         return lines
+    if kind == "unfinished_run":
+        return [f"{path}: part files of an unfinished run (method {facts['method']}): {facts['windows_done']} of "
+                f"{facts['windows']} windows done; run the command again with --resume to finish it"]
+    if kind == "unfinished_evaluation":
+        return [f"{path}: an unfinished evaluation: {facts['windows_done']} windows done; run cmax evaluate again "
+                "with --resume to finish it"]
+    if kind == "sequences":
+        return [f"{path}: a folder of {len(facts['sequences'])} sequences: {', '.join(facts['sequences'])}"]
     raise InfoError(f"{path}: unknown kind {kind!r}")

@@ -462,9 +462,10 @@ def write_result(result: SimResult, out_dir, name: str) -> dict:
     final = Path(out_dir)
     final.mkdir(parents=True, exist_ok=True)
     remove_stale_temps(final)  # of killed runs (``.NAME.PID.*.tmp`` of processes that no longer run)
-    # the events as written (float64 x, y, t, p): the least the files take (the frames and GT are compressed);
+    # every array as written, uncompressed (the frames and GT are written lzf-compressed: an upper bound);
     # HDF5 can crash the process on a full disk, so it is checked first
-    require_free(final / name, sum(32 * len(ev) for ev in result.events.values()), "the simulated sequence")
+    arrays = [*result.events.values(), *result.frames.values(), result.depth, result.flow_dist, result.pose]
+    require_free(final / name, sum(int(np.asarray(a).nbytes) for a in arrays), "the simulated sequence (uncompressed)")
     tmp = Path(tempfile.mkdtemp(prefix=temp_prefix(name), suffix=".tmp", dir=final))
     try:
         paths = _write_result_files(result, tmp, name)

@@ -73,3 +73,13 @@ def test_temporaries_of_killed_writers_are_removed_by_the_next_write(tmp_path):
     os.utime(folder / stale[0], (0, 0))
     write_text_atomic(folder / "other.json", "{}")
     assert (folder / stale[0]).exists()
+
+
+def test_a_full_disk_names_the_file_being_written(tmp_path):
+    import errno
+
+    target = tmp_path / "part.npz"
+    with pytest.raises(OSError, match=r"No space left on device writing .*part.npz") as e:
+        with atomic_path(target):
+            raise OSError(errno.ENOSPC, "No space left on device")  # as numpy's write to an open file says it
+    assert e.value.errno == errno.ENOSPC and list(tmp_path.iterdir()) == []

@@ -297,6 +297,29 @@ def test_resume_continues_an_interrupted_overwrite_with_other_settings(tmp_path)
     _assert_same_files(out, tmp_path / "ref.h5")
 
 
+def test_a_ctrl_c_inside_a_compiled_kernel_stops_the_run(tmp_path):
+    # numba hands a KeyboardInterrupt raised inside a kernel back as a SystemError; it was recorded as that
+    # window's error and the run went on (and ended with status 0)
+    ev = _events()
+    windows = windows_by_time(ev, 0.02)
+
+    def solver(events, t0, t1, size):
+        if abs(t0 - windows[2].t0_s) < 1e-12:
+            try:
+                raise KeyboardInterrupt
+            except KeyboardInterrupt:
+                raise SystemError("CPUDispatcher(<function _gather>) returned a result with an exception set")  # noqa: B904 - as numba raises it (the interrupt as its context only)
+        return fake_solver(events, t0, t1, size)
+
+    with pytest.raises(KeyboardInterrupt):
+        run_windows(solver, InMemorySource(ev), windows, tmp_path / "r.h5", progress=False)
+    assert sorted(p.name for p in parts_dir_for(tmp_path / "r.h5").glob("*.npz")) == ["0000000.npz", "0000001.npz"]
+    # an error of the solver's own is still the window's, and the run goes on
+    report = run_windows(partial(fake_solver, fail_at=(windows[2].t0_s,)), InMemorySource(ev), windows,
+                         tmp_path / "r.h5", resume=True, progress=False)
+    assert report.computed == 8 and read_result(tmp_path / "r.h5").status[2].startswith("error: RuntimeError")
+
+
 def test_resume_with_existing_parts_in_parallel(tmp_path):
     ev = _events()
     windows = windows_by_time(ev, 0.02)

@@ -198,12 +198,31 @@ def test_a_file_the_disk_cannot_hold_is_refused_before_hdf5_starts(tmp_path, mon
     need = 10 * (2 * H * W * 4 + 3 * 8)  # 10 windows: the flow and a (3,) float64 extra each
     real = shutil.disk_usage
     monkeypatch.setattr(atomic.shutil, "disk_usage", lambda p: real(p)._replace(free=need - 1))
-    message = rf"w.h5: the result file \(uncompressed\) needs about {need / 1e9:.3g} GB, but its disk has"
+    message = rf"w.h5: the result file \(uncompressed\) needs up to {need / 1e9:.3g} GB, but its disk has"
     with pytest.raises(OSError, match=message) as e:
         ResultWriter(tmp_path / "w.h5", 10, (H, W), extra_specs={"omega": ((3,), float)})
     assert e.value.errno == errno.ENOSPC and list(tmp_path.iterdir()) == []
     monkeypatch.setattr(atomic.shutil, "disk_usage", lambda p: real(p)._replace(free=need))
     ResultWriter(tmp_path / "w.h5", 10, (H, W), extra_specs={"omega": ((3,), float)}).abort()
+
+
+def test_a_write_that_fails_at_close_leaves_nothing_and_names_a_full_disk(tmp_path, monkeypatch):
+    import errno
+
+    rec = WindowRecord(0.0, 1.0, np.zeros((2, H, W)), 1.0, 1.0, 0.0, 0, 5, "ok")
+    writer = ResultWriter(tmp_path / "w.h5", 1, (H, W))
+    writer.write(0, rec)
+    real_close = writer._f.close
+
+    def close():  # HDF5 flushes its cache at close: where a full disk shows
+        real_close()
+        raise RuntimeError("Disable slist on flush dest failure failed (file write failed: errno = 28, "
+                           "error message = 'No space left on device')")
+
+    monkeypatch.setattr(writer._f, "close", close)
+    with pytest.raises(OSError, match=r"No space left on device writing .*w.h5") as e:
+        writer.commit()
+    assert e.value.errno == errno.ENOSPC and list(tmp_path.iterdir()) == []
 
 
 def test_existing_file_is_replaced_only_on_commit(tmp_path):

@@ -1,5 +1,7 @@
 """The constant-depth / zero-rotation / mean-translation baseline (eval.baselines, cmax baseline)."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -53,6 +55,12 @@ def test_statistics_and_baseline(tmp_path):
     expected = rigid_flow_dense(CAM, np.zeros(3), stats.mean_velocity_m_per_s, 1.0 / stats.mean_depth_m)
     np.testing.assert_allclose(base.flow_px_per_s[0], expected, rtol=1e-5, atol=1e-6)
     assert base.attrs["baseline_of"] == "net" and base.attrs["linear_velocity_unit"] == "m/s"
+    # like's window settings are kept, the units of its arrays that the baseline does not have are not
+    mono = dataclasses.replace(_like(), attrs={"method": "egomotion", "dt_frames": 1, "inverse_depth_unit": "relative",
+                                               "relative_inverse_depth_unit": "relative"})
+    attrs = egodepth_baseline(mono, stats, CAM).attrs
+    assert attrs["dt_frames"] == 1 and attrs["depth_unit"] == "m"
+    assert "inverse_depth_unit" not in attrs and "relative_inverse_depth_unit" not in attrs
 
 
 def test_missing_gt_is_an_error(tmp_path):

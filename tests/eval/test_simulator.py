@@ -393,7 +393,8 @@ def test_a_sequence_the_disk_cannot_hold_is_refused_before_hdf5_starts(tmp_path,
 
     real = shutil.disk_usage
     monkeypatch.setattr(cmax.atomic.shutil, "disk_usage", lambda p: real(p)._replace(free=1000))
-    with pytest.raises(OSError, match=r"sim: the simulated sequence needs about .* GB, but its disk has 1e-06 GB") as e:
+    message = r"sim: the simulated sequence \(uncompressed\) needs up to .* GB, but its disk has 1e-06 GB"
+    with pytest.raises(OSError, match=message) as e:
         simulate("indoor_flying", tmp_path / "out", duration_s=0.05, seed=0, progress=False, camera_scale=0.25,
                  name="sim")
     assert e.value.errno == errno.ENOSPC and list((tmp_path / "out").iterdir()) == []

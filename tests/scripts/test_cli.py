@@ -342,6 +342,10 @@ def test_output_that_is_a_folder_is_refused_before_anything_is_written(tmp_path,
     assert rc == 2 and f"--out {src / 'sub' / 'r.h5'}: {src} is a file, so no folder can be made there" in err
     rc = main(["simulate", "rotation", "--out", str(src / "sims"), "--duration", "0.1"])
     assert rc == 2 and f"{src} is a file, so no folder can be made there" in capsys.readouterr().err
+    rc, _, err = _run(capsys, src, "--out", tmp_path / "r2.h5", "--figure", src / "f.png")
+    assert rc == 2 and f"--figure {src / 'f.png'}: {src} is a file" in err and not (tmp_path / "r2.h5").exists()
+    rc = main(["demo", "--quick", "--out", str(src / "demo")])
+    assert rc == 2 and f"--out {src / 'demo'}: {src} is a file" in capsys.readouterr().err
     # a very high --min-window-events is said to take every event
     rc, _, err = _run(capsys, src, "--out", tmp_path / "r.h5", "--min-window-events", 10**8)
     assert rc == 0 and "is more than the input's 3000 events: every window is solved on all of them" in err
@@ -383,7 +387,7 @@ def test_a_full_disk_says_what_was_kept(tmp_path, capsys, monkeypatch):
     rc, _, err = _run(capsys, npz, "--out", tmp_path / "r.h5", "--window-ms", 30)
     assert rc == 2
     assert ("cmax: error: [Errno 28] No space left on device (not enough disk space); finished windows are kept, run "
-            "again with --resume to continue, once there is room") in err
+            "again with --resume once there is room to continue") in err
     assert [p.name for p in (tmp_path / "r.h5.parts").glob("*.npz")] == ["0000000.npz"]
 
 

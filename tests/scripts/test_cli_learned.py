@@ -135,12 +135,12 @@ def test_a_full_disk_in_training_says_the_last_checkpoint_is_kept(sim, tmp_path,
     args = ["train", "--data", str(sim["data"]), "--no-progress", "--out"]
     rc, _, err = cli(capsys, *args, tmp_path / "early")
     assert rc == 2 and err.strip() == ("cmax: error: [Errno 28] No space left on device (not enough disk space); no "
-                                       "checkpoint was written yet: run again without --resume, once there is room")
+                                       "checkpoint was written yet: run again without --resume once there is room")
     (tmp_path / "later").mkdir()
     rc, _, err = cli(capsys, *args, tmp_path / "later")
     assert rc == 2 and err.strip() == ("cmax: error: [Errno 28] No space left on device (not enough disk space); the "
-                                       "run's last checkpoint is kept, run again with --resume to continue from it, "
-                                       "once there is room")
+                                       "run's last checkpoint is kept, run again with --resume once there is room to "
+                                       "continue from it")
     # as a step of another command (the demo), the step's own advice is left out
     from scripts.cli import main
 

@@ -97,8 +97,9 @@ def test_calibration_folder(tmp_path, capsys):
 
 
 def test_paths_it_does_not_know(files, tmp_path, capsys):
-    rc, _, err = cli(capsys, tmp_path / "missing.h5")
+    rc, out, err = cli(capsys, tmp_path / "missing.h5", files["gt"])
     assert rc == 2 and "missing.h5: no such file or folder" in err
+    assert "MVSEC ground truth" in out  # the other paths are still described
     (tmp_path / "notes.txt").write_text("hello")
     rc, _, err = cli(capsys, tmp_path / "notes.txt")
     assert rc == 2 and "notes.txt: not an .npz, .pt, .yaml or readable HDF5 file" in err
@@ -129,3 +130,32 @@ def test_training_run_folder(tmp_path, capsys):
     assert rc == 0, err
     assert "run: training run (checkpoint.pt, config.json, metrics.csv)" in out
     assert "  step 2 of 2, epoch 0; resumable" in out and "num_events = 600, crop = [32, 64]" in out
+
+
+def test_unfinished_runs_and_a_folder_of_sequences(files, tmp_path, capsys, monkeypatch):
+    import cmax.driver
+    from cmax.driver import InMemorySource, run_windows, windows_by_time
+    from tests.cmax.test_driver import _events, fake_solver
+
+    ev = _events()
+    windows = windows_by_time(ev, 0.02)
+    real = cmax.driver._write_part
+
+    def stop_after_three(parts, k, record):
+        if k == 3:
+            raise KeyboardInterrupt
+        real(parts, k, record)
+
+    monkeypatch.setattr(cmax.driver, "_write_part", stop_after_three)
+    with pytest.raises(KeyboardInterrupt):
+        run_windows(fake_solver, InMemorySource(ev), windows, tmp_path / "r.h5", attrs={"method": "fake"},
+                    progress=False)
+    rc, out, err = cli(capsys, tmp_path / "r.h5.parts", files["data"].parent)
+    assert rc == 0, err
+    assert ("r.h5.parts: part files of an unfinished run (method fake): 3 of 10 windows done; run the command again "
+            "with --resume to finish it") in out
+    assert f"{files['data'].parent}: a folder of 1 sequences: {files['data'].name[:-len('_data.hdf5')]}" in out
+    (tmp_path / "ev" / ".evaluate_parts").mkdir(parents=True)
+    (tmp_path / "ev" / ".evaluate_parts" / "windows.jsonl").write_text('{"k": 0}\n{"k": 1}\n')
+    rc, out, _ = cli(capsys, tmp_path / "ev")
+    assert rc == 0 and "ev: an unfinished evaluation: 2 windows done; run cmax evaluate again with --resume" in out
