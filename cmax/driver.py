@@ -58,6 +58,7 @@ from typing import Protocol
 import numpy as np
 from tqdm import tqdm
 
+from . import interrupts
 from .atomic import atomic_path, free_bytes, sweep_once, write_text_atomic
 from .events import Events, EventsError, EventValuesError
 from .result_file import ResultFileError, ResultWriter, WindowRecord, read_result, to_jsonable
@@ -626,6 +627,7 @@ def run_windows(solver: Callable, source: EventSource, windows, out: str | os.Pa
             for k in todo:
                 runner(k)
                 progress_bar.update(1)
+                interrupts.check()  # a Ctrl-C the window's own code lost stops the run here
     else:
         # workers are started (forked) before the progress bar starts its monitor thread
         executor = ProcessPoolExecutor(min(jobs, len(todo)), mp_context=_mp_context(),
@@ -636,6 +638,7 @@ def run_windows(solver: Callable, source: EventSource, windows, out: str | os.Pa
                 for future in as_completed(futures):
                     future.result()
                     progress_bar.update(1)
+                    interrupts.check()
         except BrokenProcessPool as exc:
             raise DriverError(f"a worker process died ({exc}; out of memory?); the finished windows are "
                               f"kept in {parts}, run again with resume to continue") from exc
@@ -683,6 +686,7 @@ def run_records(record_of: Callable[[int, Window], WindowRecord], windows, out: 
                                   f"[{record.event_i0}, {record.event_i1}), not for {windows[k]}")
             _write_part(parts, k, record)
             bar.update(1)
+            interrupts.check()
     _finish(out, parts, windows, sensor_size, attrs, keep_parts, extra_specs)
     return RunReport(out, len(windows), len(todo), len(done_ks), time.perf_counter() - start)
 

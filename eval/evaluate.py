@@ -103,6 +103,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from cmax import interrupts
 from cmax.atomic import temp_prefix, write_text_atomic
 from cmax.events import EventsError
 from cmax.mvsec import MvsecData, MvsecFormatError
@@ -889,6 +890,7 @@ def evaluate_flow(data_path, gt_path, pred_path, dt: int, protocol: str | FlowPr
                 for k in todo:
                     parts.add(_evaluate_window(inp, k, protocol, outdoor, sec))
                     bar.update(1)
+                    interrupts.check()  # a Ctrl-C lost on the way stops the run here
         finally:
             parts.close()
         records = [parts.records[k] for k in range(len(inp.pred))]

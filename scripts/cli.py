@@ -51,6 +51,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import contextlib
 import dataclasses
 import errno
 import math
@@ -62,6 +63,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cmax import interrupts
 from cmax.driver import DriverError, InMemorySource, parts_dir_for, run_windows, windows_by_count, windows_by_time
 from cmax.egomotion import RIGID_INITS
 from cmax.events import EventsError, load_npz
@@ -1262,7 +1264,8 @@ def main(argv: list[str] | None = None, *, nested: bool = False) -> int:
     default_format = warnings.formatwarning
     warnings.formatwarning = _format_warning
     try:
-        return int(args.run(args))
+        with contextlib.nullcontext() if nested else interrupts.recording():
+            return int(args.run(args))
     except BrokenPipeError:
         # the reader of our output went away (``cmax ... | head``): stop quietly, as other tools do; the
         # interpreter's final flush of stdout would fail again, so point stdout at devnull first

@@ -320,6 +320,35 @@ def test_a_ctrl_c_inside_a_compiled_kernel_stops_the_run(tmp_path):
     assert report.computed == 8 and read_result(tmp_path / "r.h5").status[2].startswith("error: RuntimeError")
 
 
+def test_a_ctrl_c_lost_inside_a_window_stops_the_run_after_it(tmp_path):
+    # Python drops a KeyboardInterrupt raised in a finaliser ("Exception ignored in ..."): the record of the
+    # command line's handler (cmax.interrupts) stops the run at the next window all the same
+    import signal
+
+    from cmax import interrupts
+
+    ev = _events()
+    windows = windows_by_time(ev, 0.02)
+
+    def solver(events, t0, t1, size):
+        if abs(t0 - windows[2].t0_s) < 1e-12:
+            try:
+                os.kill(os.getpid(), signal.SIGINT)
+                for _ in range(100):  # the handler runs at the next bytecodes
+                    sum(range(1000))
+            except KeyboardInterrupt:
+                pass  # lost, as in a __del__
+        return fake_solver(events, t0, t1, size)
+
+    before = signal.getsignal(signal.SIGINT)
+    with interrupts.recording():
+        with pytest.raises(KeyboardInterrupt):
+            run_windows(solver, InMemorySource(ev), windows, tmp_path / "r.h5", progress=False)
+    assert signal.getsignal(signal.SIGINT) is before and not interrupts.requested()
+    assert sorted(p.name for p in parts_dir_for(tmp_path / "r.h5").glob("*.npz")) == [
+        "0000000.npz", "0000001.npz", "0000002.npz"]  # the window itself finished, the next did not start
+
+
 def test_resume_with_existing_parts_in_parallel(tmp_path):
     ev = _events()
     windows = windows_by_time(ev, 0.02)
