@@ -25,8 +25,8 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-__all__ = ["STALE_AFTER_S", "atomic_path", "commit_temp", "discard_temp", "free_bytes", "host_tag", "make_temp",
-           "remove_stale_temps", "require_free", "sweep_once", "temp_prefix", "write_text_atomic"]
+__all__ = ["DISK_FULL", "STALE_AFTER_S", "atomic_path", "commit_temp", "discard_temp", "free_bytes", "host_tag",
+           "make_temp", "remove_stale_temps", "require_free", "sweep_once", "temp_prefix", "write_text_atomic"]
 
 
 def _read_umask() -> int:
@@ -41,6 +41,9 @@ _UMASK = _read_umask()
 #: (pid, folder) pairs whose stale temporaries this process has removed already (once per folder: a
 #: folder of many part files is not listed again for each)
 _SWEPT: set = set()
+
+#: The errnos of a full disk or of a full quota
+DISK_FULL = frozenset({errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC)})
 
 #: A temporary untouched for less than this is never removed, whatever its name says (a writer in another
 #: PID namespace of this host that looks dead from here)
@@ -129,10 +132,10 @@ def sweep_once(folder: str | os.PathLike) -> None:
 def free_bytes(path: str | os.PathLike) -> int | None:
     """Bytes free for this user on the disk that holds (or would hold) ``path``, or None where it cannot
     be told."""
-    where = Path(path).absolute()
-    while not where.exists() and where != where.parent:
-        where = where.parent
     try:
+        where = Path(path).absolute()
+        while not where.exists() and where != where.parent:  # (exists() raises for an unsearchable folder)
+            where = where.parent
         return int(shutil.disk_usage(where).free)
     except OSError:
         return None
@@ -186,8 +189,9 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         commit_temp(tmp, path)
     except OSError as exc:
         discard_temp(tmp)
-        if exc.errno == errno.ENOSPC and not exc.filename and str(path) not in str(exc):  # (numpy's writes name none)
-            raise OSError(errno.ENOSPC, f"No space left on device writing {path}") from exc
+        # numpy's writes to an open file name none, others the temporary just removed: the target is named
+        if exc.errno in DISK_FULL and exc.filename in (None, str(tmp)) and str(path) not in str(exc):
+            raise OSError(exc.errno, f"{exc.strerror or 'No space left on device'} writing {path}") from exc
         raise
     except BaseException:
         discard_temp(tmp)

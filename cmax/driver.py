@@ -280,22 +280,10 @@ def solve_window(solver: Callable, source: EventSource, window: Window, sensor_s
         result = solver(events, t0_s, t1_s, tuple(sensor_size), **reference)
         return result_to_record(result, window, sensor_size, n)
     except Exception as exc:  # a bad window never stops the run
-        if _interrupted_inside(exc):
+        if interrupts.carries(exc):  # a Ctrl-C inside a compiled kernel: the run stops
             raise KeyboardInterrupt from exc
         status = _one_line(f"error: {type(exc).__name__}: {exc}")
         return _flagged(window, sensor_size, status, n, time.perf_counter() - start)
-
-
-def _interrupted_inside(exc: BaseException) -> bool:
-    """Whether ``exc`` carries a Ctrl-C: a KeyboardInterrupt that arrived inside a compiled kernel comes back
-    as the SystemError "returned a result with an exception set", with the interrupt as its context."""
-    seen = set()
-    while exc is not None and id(exc) not in seen:
-        if isinstance(exc, KeyboardInterrupt):
-            return True
-        seen.add(id(exc))
-        exc = exc.__cause__ or exc.__context__
-    return False
 
 
 # -- part files ---------------------------------------------------------------------------------------
@@ -640,6 +628,8 @@ def run_windows(solver: Callable, source: EventSource, windows, out: str | os.Pa
                     progress_bar.update(1)
                     interrupts.check()
         except BrokenProcessPool as exc:
+            if interrupts.requested():  # the workers died of the Ctrl-C
+                raise KeyboardInterrupt from exc
             raise DriverError(f"a worker process died ({exc}; out of memory?); the finished windows are "
                               f"kept in {parts}, run again with resume to continue") from exc
         finally:

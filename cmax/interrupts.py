@@ -13,7 +13,7 @@ import signal
 import threading
 from contextlib import contextmanager
 
-__all__ = ["check", "recording", "requested"]
+__all__ = ["carries", "check", "note", "recording", "requested"]
 
 _REQUESTED = False
 
@@ -29,9 +29,26 @@ def check() -> None:
         raise KeyboardInterrupt
 
 
-def _handler(signum, frame) -> None:
+def note() -> None:
+    """Record a Ctrl-C (for a SIGINT handler of its own, as the training loop's)."""
     global _REQUESTED
     _REQUESTED = True
+
+
+def carries(exc: BaseException | None) -> bool:
+    """Whether ``exc`` is or was caused by a Ctrl-C: a KeyboardInterrupt that arrived inside a compiled kernel
+    comes back as the SystemError "returned a result with an exception set", the interrupt as its context."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, KeyboardInterrupt):
+            return True
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return False
+
+
+def _handler(signum, frame) -> None:
+    note()
     raise KeyboardInterrupt
 
 
@@ -42,13 +59,14 @@ def recording():
     after it."""
     global _REQUESTED
     _REQUESTED = False
-    previous = None
+    installed, previous = False, None
     if threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGINT) is not \
             signal.SIG_IGN:
         previous = signal.signal(signal.SIGINT, _handler)
+        installed = True
     try:
         yield
     finally:
-        if previous is not None:
-            signal.signal(signal.SIGINT, previous)
+        if installed:  # (None: a handler not set from Python, as where Python is embedded)
+            signal.signal(signal.SIGINT, previous if previous is not None else signal.SIG_DFL)
         _REQUESTED = False

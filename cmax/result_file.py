@@ -42,7 +42,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from .atomic import commit_temp, discard_temp, make_temp, require_free, sweep_once
+from .atomic import DISK_FULL, commit_temp, discard_temp, make_temp, require_free, sweep_once
 
 __all__ = [
     "FORMAT_NAME",
@@ -291,8 +291,9 @@ class ResultWriter:
             self._f.close()  # HDF5 writes what it cached: a full disk shows here
         except Exception as exc:  # noqa: BLE001 - HDF5 reports a failed write as RuntimeError or OSError
             self.abort()
-            if "errno = 28" in str(exc) or "No space left" in str(exc):
-                raise OSError(errno.ENOSPC, f"No space left on device writing {self.path}") from exc
+            text = str(exc)
+            if any(f"errno = {e}" in text for e in DISK_FULL) or "No space left" in text or "quota" in text.lower():
+                raise OSError(errno.ENOSPC, f"No space left on device (or quota) writing {self.path}") from exc
             raise
         commit_temp(self._tmp, self.path)
         self._tmp = None

@@ -42,6 +42,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from . import interrupts
 from .driver import POST_PROCESSING_KEY
 from .result_file import read_result, update_result
 
@@ -101,6 +102,8 @@ def _attempt(refine, k: int, omega, velocity):
     try:
         return k, refine(k, omega, velocity), None
     except Exception as exc:  # reported by the caller, which keeps the window's own answer
+        if interrupts.carries(exc):  # a Ctrl-C inside a compiled kernel stops the pass (and the file stays)
+            raise KeyboardInterrupt from exc
         return k, None, f"{type(exc).__name__}: {exc}"
 
 
@@ -189,6 +192,7 @@ def smooth_result_velocities(path: str | os.PathLike, sigma_s: float, *, unit: b
         answers = _refined_answers(refine, ks, extras[ROTATION_RAW_KEY], smoothed, jobs)
         for k, out, error in tqdm(answers, total=len(ks), disable=not progress, desc="refine from neighbours",
                                   unit="window", dynamic_ncols=True):
+            interrupts.check()  # a Ctrl-C lost on the way stops the pass before the file is replaced
             if error is not None:  # one window never stops the pass: it keeps its own answer
                 warnings.warn(f"{path}: window {k}: the refinement from the neighbours' mean failed ({error}); "
                               "it keeps its own answer", RuntimeWarning, stacklevel=2)

@@ -104,7 +104,7 @@ import numpy as np
 from tqdm import tqdm
 
 from cmax import interrupts
-from cmax.atomic import temp_prefix, write_text_atomic
+from cmax.atomic import atomic_path, temp_prefix, write_text_atomic
 from cmax.events import EventsError
 from cmax.mvsec import MvsecData, MvsecFormatError
 from cmax.result_file import ResultFileError, inverse_depth_is_metric, read_result, read_window_flow
@@ -201,8 +201,12 @@ def _clean(value):
     return value
 
 
+def _json_text(obj) -> str:
+    return json.dumps(_clean(obj), indent=1, allow_nan=False) + "\n"
+
+
 def _write_json_atomic(path: Path, obj) -> None:
-    write_text_atomic(path, json.dumps(_clean(obj), indent=1, allow_nan=False) + "\n")
+    write_text_atomic(path, _json_text(obj))
 
 
 def _file_id(path: Path) -> dict:
@@ -921,11 +925,14 @@ def evaluate_flow(data_path, gt_path, pred_path, dt: int, protocol: str | FlowPr
                                                            protocol, outdoor, stage, figures, sequence, method, dt,
                                                            time_tol_s)
             metrics["windows"] = records
-            for rel in metrics["figures"]:
-                (out_dir / rel).parent.mkdir(parents=True, exist_ok=True)
-                os.replace(stage / rel, out_dir / rel)
             path = out_dir / "metrics.json"
-            _write_json_atomic(path, metrics)
+            # the new metrics.json is written whole first (a full disk fails here, before anything is
+            # replaced), then the figures are moved in (renames), then it is moved in itself
+            with atomic_path(path) as tmp:
+                tmp.write_text(_json_text(metrics), encoding="utf-8")
+                for rel in metrics["figures"]:
+                    (out_dir / rel).parent.mkdir(parents=True, exist_ok=True)
+                    os.replace(stage / rel, out_dir / rel)
         finally:
             shutil.rmtree(stage, ignore_errors=True)
         _drop_old_figures(out_dir, old_figures, metrics["figures"])

@@ -86,6 +86,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 from tqdm import tqdm
 
+from cmax import interrupts
 from cmax.atomic import atomic_path, free_bytes, write_text_atomic
 
 try:
@@ -368,10 +369,11 @@ KNOWN_FORMATS = {CHECKPOINT_FORMAT: ("flow-network", "flow"),
 
 def _checkpoint_globals() -> list:
     """The classes besides tensors and plain values that :func:`train`'s checkpoints hold: numpy's RNG state
-    (an array of its dtype) and torch's version string."""
-    multiarray = (getattr(np, "_core", None) or np.core).multiarray
-    return [multiarray._reconstruct, np.ndarray, np.dtype, type(np.dtype(np.uint32)),
-            torch.torch_version.TorchVersion]
+    (an array of its dtype) and torch's version string. numpy's array constructor under the names of both
+    numpy 1 (``numpy.core``) and 2 (``numpy._core``): a pickle names the module of the numpy that saved it."""
+    reconstruct = (getattr(np, "_core", None) or np.core).multiarray._reconstruct
+    return [(reconstruct, "numpy.core.multiarray._reconstruct"), (reconstruct, "numpy._core.multiarray._reconstruct"),
+            np.ndarray, np.dtype, type(np.dtype(np.uint32)), torch.torch_version.TorchVersion]
 
 
 def load_checkpoint(path: str | os.PathLike, expected_format: str = CHECKPOINT_FORMAT) -> dict:
@@ -867,6 +869,7 @@ def _run_training(config, run_dir: Path, ckpt: dict | None, model: torch.nn.Modu
 
     def ask_to_stop(signum, frame):
         if interrupt["asked"]:
+            interrupts.note()
             raise KeyboardInterrupt
         interrupt["asked"] = True
         bar.write("interrupted: finishing this step and writing a checkpoint (Ctrl-C again to stop at once)")

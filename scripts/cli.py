@@ -53,7 +53,6 @@ import argparse
 import ast
 import contextlib
 import dataclasses
-import errno
 import math
 import os
 import sys
@@ -64,6 +63,7 @@ from pathlib import Path
 import numpy as np
 
 from cmax import interrupts
+from cmax.atomic import DISK_FULL
 from cmax.driver import DriverError, InMemorySource, parts_dir_for, run_windows, windows_by_count, windows_by_time
 from cmax.egomotion import RIGID_INITS
 from cmax.events import EventsError, load_npz
@@ -1220,8 +1220,6 @@ _INTERRUPTED = {
 }
 
 
-#: the errnos of a full disk (or quota)
-_DISK_FULL = {errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC)}
 
 
 def _disk_full_kept(args) -> str:
@@ -1276,13 +1274,20 @@ def main(argv: list[str] | None = None, *, nested: bool = False) -> int:
         return 141  # 128 + SIGPIPE, the shell's status for a process killed by a broken pipe
     except (CliError, *_INPUT_ERRORS) as exc:
         message = " ".join(str(exc).split()) or type(exc).__name__
-        if isinstance(exc, OSError) and exc.errno in _DISK_FULL and not nested:  # (a demo step: the demo's words)
+        if isinstance(exc, OSError) and exc.errno in DISK_FULL and not nested:  # (a demo step: the demo's words)
             message += f" (not enough disk space); {_disk_full_kept(args)}"
         print(f"cmax: error: {message}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         if nested:
             raise
+        print(f"cmax: interrupted; {_interrupted(args)}", file=sys.stderr)
+        return 130
+    except Exception as exc:
+        if not interrupts.carries(exc):  # a bug: the traceback is what a report needs
+            raise
+        if nested:  # a Ctrl-C inside a compiled kernel, come back as the SystemError it was turned into
+            raise KeyboardInterrupt from exc
         print(f"cmax: interrupted; {_interrupted(args)}", file=sys.stderr)
         return 130
     finally:

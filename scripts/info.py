@@ -2,9 +2,12 @@
 
 Recognised: event files (``.npz`` with t, x, y, p), MVSEC data files (``davis/<camera>/events``), MVSEC
 ground-truth files (``davis/left/`` depth, flow, pose), result files (``cmax solve`` / ``predict`` /
-``baseline``), checkpoints (``cmax train``, either network), calibration folders (a ``camchain*.yaml``),
-evaluation folders (``metrics.json``) and training runs (``checkpoint.pt``). :func:`describe` returns the
-facts as a JSON-able dict, :func:`format_info` as lines for a person.
+``baseline``; their settings with values), checkpoints (``cmax train``, either network), calibration
+folders (a ``camchain*.yaml``), evaluation folders (``metrics.json``), training runs (``checkpoint.pt``),
+the part files of an unfinished solve / predict (``RESULT.h5.parts``) or evaluation (``.evaluate_parts``)
+and folders of sequences (``*_data.hdf5``). :func:`describe` returns the facts as a JSON-able dict,
+:func:`format_info` as lines for a person. The command goes on past a path it cannot describe (said on
+stderr) and then exits with status 2.
 """
 
 from __future__ import annotations
@@ -185,10 +188,11 @@ def _parts(path: Path) -> dict:
         manifest = json.loads((path / "manifest.json").read_text(encoding="utf-8"))
     except ValueError as exc:
         raise InfoError(f"{path / 'manifest.json'}: not JSON ({exc})") from exc
-    windows = manifest.get("windows") if isinstance(manifest, dict) else None
+    manifest = manifest if isinstance(manifest, dict) else {}
+    windows, attrs = manifest.get("windows"), manifest.get("attrs")
     return {"kind": "unfinished_run", "windows": len(windows) if isinstance(windows, list) else None,
             "windows_done": sum(1 for _ in path.glob("[0-9]*.npz")),
-            "method": (manifest.get("attrs") or {}).get("method") if isinstance(manifest, dict) else None}
+            "method": attrs.get("method") if isinstance(attrs, dict) else None}
 
 
 def describe(path: str | os.PathLike) -> dict:

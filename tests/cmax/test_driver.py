@@ -340,11 +340,15 @@ def test_a_ctrl_c_lost_inside_a_window_stops_the_run_after_it(tmp_path):
                 pass  # lost, as in a __del__
         return fake_solver(events, t0, t1, size)
 
-    before = signal.getsignal(signal.SIGINT)
-    with interrupts.recording():
-        with pytest.raises(KeyboardInterrupt):
-            run_windows(solver, InMemorySource(ev), windows, tmp_path / "r.h5", progress=False)
-    assert signal.getsignal(signal.SIGINT) is before and not interrupts.requested()
+    # (Ctrl-C as a terminal delivers it, also where the tests run with SIGINT ignored: nohup, a background job)
+    outer = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with interrupts.recording():
+            with pytest.raises(KeyboardInterrupt):
+                run_windows(solver, InMemorySource(ev), windows, tmp_path / "r.h5", progress=False)
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler and not interrupts.requested()
+    finally:
+        signal.signal(signal.SIGINT, outer)
     assert sorted(p.name for p in parts_dir_for(tmp_path / "r.h5").glob("*.npz")) == [
         "0000000.npz", "0000001.npz", "0000002.npz"]  # the window itself finished, the next did not start
 

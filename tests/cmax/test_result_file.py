@@ -220,7 +220,7 @@ def test_a_write_that_fails_at_close_leaves_nothing_and_names_a_full_disk(tmp_pa
                            "error message = 'No space left on device')")
 
     monkeypatch.setattr(writer._f, "close", close)
-    with pytest.raises(OSError, match=r"No space left on device writing .*w.h5") as e:
+    with pytest.raises(OSError, match=r"No space left on device \(or quota\) writing .*w.h5") as e:
         writer.commit()
     assert e.value.errno == errno.ENOSPC and list(tmp_path.iterdir()) == []
 

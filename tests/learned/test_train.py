@@ -145,10 +145,15 @@ def test_ctrl_c_finishes_the_step_checkpoints_it_and_resumes_exactly(straight, s
         return out
 
     real = _hook_loss(monkeypatch, 2, ctrl_c)
-    with pytest.raises(KeyboardInterrupt):
-        train(CFG, sim_file, tmp_path, progress=False)
+    # (Ctrl-C as a terminal delivers it, also where the tests run with SIGINT ignored: nohup, a background job)
+    outer = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            train(CFG, sim_file, tmp_path, progress=False)
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is given back
+    finally:
+        signal.signal(signal.SIGINT, outer)
     assert load_checkpoint(tmp_path / "checkpoint.pt")["step"] == 2  # step 2 finished; checkpoint_every is 3
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is given back
     monkeypatch.setattr(train_mod, "_loss_fn", real)
     resumed = train(CFG, sim_file, tmp_path, resume=True, progress=False)
     assert resumed["start_step"] == 2 and resumed["losses"] == summary["losses"][2:]
@@ -247,6 +252,27 @@ class _RunsCode:
 
     def __reduce__(self):
         return (shutil.copyfile, (__file__, self.marker))
+
+
+def test_a_checkpoint_saved_under_numpy_1_loads(straight, tmp_path):
+    # a pickle names numpy's array constructor after the numpy that saved it: numpy.core before 2.0
+    import io
+    import zipfile
+
+    _, run = straight
+    data = (run / "checkpoint.pt").read_bytes()
+    with zipfile.ZipFile(io.BytesIO(data)) as z:
+        names = z.namelist()
+        contents = {n: z.read(n) for n in names}
+    pkl = next(n for n in names if n.endswith("data.pkl"))
+    assert b"numpy._core.multiarray" in contents[pkl] or b"numpy.core.multiarray" in contents[pkl]
+    contents[pkl] = contents[pkl].replace(b"numpy._core.multiarray", b"numpy.core.multiarray")
+    out = io.BytesIO()
+    with zipfile.ZipFile(out, "w", zipfile.ZIP_STORED) as z:
+        for n in names:
+            z.writestr(n, contents[n])
+    (tmp_path / "np1.pt").write_bytes(out.getvalue())
+    assert load_checkpoint(tmp_path / "np1.pt")["step"] == load_checkpoint(run / "checkpoint.pt")["step"]
 
 
 def test_a_checkpoint_that_would_run_code_is_not_loaded(tmp_path):

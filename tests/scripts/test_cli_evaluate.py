@@ -142,6 +142,32 @@ def test_an_overwrite_stopped_while_drawing_keeps_the_earlier_evaluation_whole(e
     assert m["files"]["pred"] == str(other.resolve()) and all((out / f).is_file() for f in m["figures"])
 
 
+def test_a_full_disk_at_the_new_metrics_keeps_the_earlier_evaluation_whole(evaluated, tmp_path, capsys,
+                                                                          monkeypatch):
+    import errno
+
+    import eval.evaluate as ev
+
+    seq, pred, out, rc, _, _ = evaluated
+    assert rc == 0
+    other = make_pred(tmp_path / "other.h5", seq["data"], 1, lambda k, t0, t1: V)
+    before = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file() and ".evaluate" not in str(p)}
+
+    real = ev._json_text
+
+    def full(obj):  # the disk fills as the new metrics.json is written
+        if isinstance(obj, dict) and "figures" in obj:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(obj)
+
+    monkeypatch.setattr(ev, "_json_text", full)
+    rc, _, err = cli(capsys, "evaluate", "--data", seq["data"], "--gt", seq["gt"], "--dt", 1, "--out", out,
+                     "--no-progress", "--all-windows", "--pred", other, "--figures", 1, "--overwrite")
+    assert rc == 2 and "No space left on device writing" in err and "metrics.json" in err
+    after = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file() and ".evaluate" not in str(p)}
+    assert after == before  # the new figures were not moved in: the metrics failed first
+
+
 def test_evaluate_bad_input(tmp_path, capsys):
     seq = make_sequence(tmp_path)
     pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V)

@@ -233,3 +233,26 @@ def test_an_interrupted_step_leaves_the_message_to_the_demo(tmp_path, capsys, mo
     assert "cmax: interrupted" not in capsys.readouterr().err  # not the step's own advice (e.g. a --resume)
     assert scripts.cli.main(["tables", str(tmp_path)]) == 130  # run alone, it says what it kept
     assert "cmax: interrupted; nothing was written" in capsys.readouterr().err
+
+
+def test_a_ctrl_c_that_came_back_as_another_error_is_an_interrupt(tmp_path, capsys, monkeypatch):
+    import scripts.cli
+
+    def kernel(*args, **kwargs):  # numba hands a Ctrl-C inside a kernel back as this SystemError
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt:
+            raise SystemError("CPUDispatcher(<function k>) returned a result with an exception set")  # noqa: B904
+
+    monkeypatch.setattr(scripts.cli, "load_results", kernel)
+    assert scripts.cli.main(["tables", str(tmp_path)]) == 130
+    assert "cmax: interrupted; nothing was written" in capsys.readouterr().err
+    with pytest.raises(KeyboardInterrupt):
+        scripts.cli.main(["tables", str(tmp_path)], nested=True)
+
+    def bug(*args, **kwargs):
+        raise SystemError("a bug")
+
+    monkeypatch.setattr(scripts.cli, "load_results", bug)
+    with pytest.raises(SystemError, match="a bug"):  # not an interrupt: its traceback is kept
+        scripts.cli.main(["tables", str(tmp_path)])
