@@ -1,4 +1,4 @@
-"""A Ctrl-C that cannot be lost: the command line's SIGINT handler records it before raising
+"""A Ctrl-C that is not lost on the way: the command line's SIGINT handler records it before raising
 KeyboardInterrupt, and long loops check the record between their steps (:func:`check`).
 
 Python drops a KeyboardInterrupt raised while a finaliser runs (a ``__del__`` or a weakref callback:
