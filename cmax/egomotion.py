@@ -565,8 +565,10 @@ class EgomotionSolver(RotationSolver):
         size = float(c.init_patch_size)
         gh, gw = flow.patch_flow_px_per_s.shape[1:]
         # events per patch of the patch-flow grid (the patch whose square holds the event)
-        cell = (np.minimum((events.y // size).astype(np.int64), gh - 1) * gw
-                + np.minimum((events.x // size).astype(np.int64), gw - 1))
+        cells = PatchGrid((h, w), size)
+        if cells.grid_shape != (gh, gw):
+            raise RuntimeError(f"the patch flow's grid is {gh} x {gw}, its patches make {cells.grid_shape}")
+        cell = cells.patch_index(events.x, events.y)
         keep = np.bincount(cell, minlength=gh * gw) >= c.init_min_events
         if keep.sum() < 6:
             return None

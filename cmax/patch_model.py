@@ -47,6 +47,14 @@ class PatchGrid:
         gh, gw = self.grid_shape
         return 2 * gh * gw
 
+    def patch_index(self, x, y) -> np.ndarray:
+        """Flat index (row-major over :attr:`grid_shape`) of the patch whose square holds each point; points
+        beyond the grid (rectified events reach half a pixel past the border) take the nearest patch."""
+        gh, gw = self.grid_shape
+        p = self.patch_size
+        return (np.clip((np.asarray(y) // p).astype(np.int64), 0, gh - 1) * gw
+                + np.clip((np.asarray(x) // p).astype(np.int64), 0, gw - 1))
+
     def _axis_weights(self, coord: np.ndarray, count: int):
         """Index of the lower patch centre and the weight of the upper one, along one axis."""
         c = (np.asarray(coord, dtype=np.float64) + 0.5) / self.patch_size - 0.5

@@ -10,6 +10,9 @@ and maps the solver's dense outputs back to the raw grid, where the events, MVSE
 * a raw pixel ``p`` looks up its rectified position ``q = (map_x[p], map_y[p])`` (the forward maps of
   the calibration folder, ``eval.calibration.read_rectification_maps``);
 * the inverse depth (and any other (H, W) output) at ``p`` is the rectified field's, bilinear at ``q``;
+  given the ``depth_ratio`` ``Z_raw / Z_rect`` of each raw pixel (``eval.calibration.raw_depth_ratio``:
+  the rectification rotates the camera, so a point's z differs between the two frames by up to about
+  1 % on MVSEC), the inverse depth is divided by it, to the raw camera's z of ``depth_image_raw``;
 * the flow at ``p`` is the rectified flow at ``q`` through the inverse of the maps' Jacobian
   ``J = dq / dp`` (central differences): a velocity ``dq/dt`` on the rectified grid is
   ``dp/dt = J^-1 dq/dt`` on the raw one.
@@ -59,10 +62,12 @@ class RectifiedEventSource:
 @dataclass(frozen=True, eq=False)
 class RawGrid:
     """Moves dense fields from the rectified grid to the raw one (module docstring). ``map_x``, ``map_y``:
-    (H, W) rectified coordinates of each raw pixel (the forward rectification maps)."""
+    (H, W) rectified coordinates of each raw pixel (the forward rectification maps); ``depth_ratio``:
+    optional (H, W) ``Z_raw / Z_rect`` of each raw pixel (None: the depths are left the rectified frame's)."""
 
     map_x: np.ndarray
     map_y: np.ndarray
+    depth_ratio: np.ndarray | None = None
     _jinv: tuple = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -77,6 +82,11 @@ class RawGrid:
         inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
         object.__setattr__(self, "map_x", np.where(np.isfinite(mx), mx, 0.0))
         object.__setattr__(self, "map_y", np.where(np.isfinite(my), my, 0.0))
+        if self.depth_ratio is not None:
+            ratio = np.asarray(self.depth_ratio, dtype=np.float64)
+            if ratio.shape != mx.shape or not np.all(np.isfinite(ratio) & (ratio > 0)):
+                raise ValueError(f"depth_ratio must be a positive, finite {mx.shape} array")
+            object.__setattr__(self, "depth_ratio", ratio)
         # J^-1 = [[d, -b], [-c, a]] / det; zero where the map has no finite, invertible entry
         object.__setattr__(self, "_jinv", (d * inv, -b * inv, -c * inv, a * inv, ok))
 
@@ -88,6 +98,19 @@ class RawGrid:
         """A scalar field (..., H, W) of the rectified grid, on the raw grid (bilinear; its dtype kept)."""
         a = np.asarray(image)
         return sample_bilinear(a.astype(np.float64), self.map_x, self.map_y).astype(a.dtype)
+
+    def inverse_depth(self, image: np.ndarray) -> np.ndarray:
+        """An inverse depth (H, W) of the rectified grid, on the raw grid: :meth:`field`, then over
+        ``depth_ratio`` (the raw camera's z) when the grid has one."""
+        a = np.asarray(image)
+        out = self.field(a)
+        return out if self.depth_ratio is None else (out / self.depth_ratio).astype(a.dtype)
+
+    def depth(self, depth_raw_grid: np.ndarray) -> np.ndarray:
+        """A depth (..., H, W) already on the raw grid but as the rectified camera's z, as the raw camera's
+        z (times ``depth_ratio``; unchanged without one)."""
+        a = np.asarray(depth_raw_grid)
+        return a if self.depth_ratio is None else (a * self.depth_ratio).astype(a.dtype)
 
     def flow(self, flow: np.ndarray) -> np.ndarray:
         """A flow (2, H, W) of the rectified grid (any unit of px per time), on the raw grid: ``J^-1`` times
@@ -106,16 +129,17 @@ class RectifiedSolver:
     """``solver`` (``solve(events, t0_s, t1_s, sensor_size, ...)``, an egomotion result) run on the window's
     events rectified by ``rectify`` (raw events -> rectified events), its dense flow and (H, W) outputs
     returned on the raw grid (module docstring). ``map_x``, ``map_y``: (H, W) rectified coordinates of each
-    raw pixel (the forward maps ``rectify`` applies)."""
+    raw pixel (the forward maps ``rectify`` applies); ``depth_ratio``: as :class:`RawGrid`'s."""
 
     solver: object
     rectify: Callable[[Events], Events]
     map_x: np.ndarray
     map_y: np.ndarray
+    depth_ratio: np.ndarray | None = None
     _grid: RawGrid = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "_grid", RawGrid(self.map_x, self.map_y))
+        object.__setattr__(self, "_grid", RawGrid(self.map_x, self.map_y, self.depth_ratio))
 
     @property
     def takes_reference_time(self) -> bool:
@@ -137,7 +161,7 @@ class RectifiedSolver:
             changes["flow_px_per_s"] = grid.flow(flow)
         depth = getattr(result, "inverse_depth", None)
         if depth is not None and np.shape(depth) == grid.shape:
-            changes["inverse_depth"] = grid.field(depth)
+            changes["inverse_depth"] = grid.inverse_depth(depth)
         extras = getattr(result, "extras", None)
         if isinstance(extras, dict):
             moved = {k: grid.field(v) for k, v in extras.items() if np.shape(v) == grid.shape}

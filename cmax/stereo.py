@@ -378,9 +378,7 @@ class StereoEgomotionSolver:
         return self.solve(events, t0_s, t1_s, reference_t0_s=reference_t0_s)
 
     def _patch_of(self, x, y) -> np.ndarray:
-        p = self.patch_px
-        gh, gw = self._grid.grid_shape
-        return (np.clip((y // p).astype(np.int64), 0, gh - 1) * gw + np.clip((x // p).astype(np.int64), 0, gw - 1))
+        return self._grid.patch_index(x, y)
 
     def _patch_sums(self, img: np.ndarray) -> np.ndarray:
         """Sums of an (H, W) image over the patches of ``patch_px`` (gh, gw) (zero padded)."""

@@ -47,6 +47,7 @@ __all__ = [
     "read_camera",
     "read_rectification_maps",
     "rectification_maps",
+    "raw_depth_ratio",
     "rectified_to_raw",
     "rectify_events",
     "stereo_extrinsics_from_rectification",
@@ -303,6 +304,19 @@ def rectification_maps(cal: CameraCalibration) -> tuple[np.ndarray, np.ndarray]:
     h, w = cal.sensor_size
     ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
     return raw_to_rectified(cal, xs, ys)
+
+
+def raw_depth_ratio(cal: CameraCalibration, map_x=None, map_y=None) -> np.ndarray:
+    """``Z_raw / Z_rect`` (H, W) of the point each raw pixel sees: its z in the raw camera frame over its z
+    in the rectified one (``X_rect = R X_raw``), from the pixel's rectified position ``(map_x, map_y)``
+    (default :func:`rectification_maps`) through ``P``. 1 everywhere when ``R`` is the identity; within
+    about 1 % of it on MVSEC's cameras (R turns them by about 0.9 degrees)."""
+    r, p = cal._require_rectification()
+    if map_x is None or map_y is None:
+        map_x, map_y = rectification_maps(cal)
+    dx = (np.asarray(map_x, dtype=np.float64) - p[0, 2]) / p[0, 0]
+    dy = (np.asarray(map_y, dtype=np.float64) - p[1, 2]) / p[1, 1]
+    return r[0, 2] * dx + r[1, 2] * dy + r[2, 2]
 
 
 def stereo_extrinsics_from_rectification(left: CameraCalibration, right: CameraCalibration) -> np.ndarray:

@@ -72,7 +72,14 @@ def _rectification(ckpt: dict, calib, rectify: bool | None, size: tuple[int, int
     from functools import partial
 
     from cmax.rectified import RawGrid
-    from eval.calibration import CalibrationError, calibration_maps, find_camchain, rectify_events
+    from eval.calibration import (
+        CalibrationError,
+        calibration_maps,
+        find_camchain,
+        raw_depth_ratio,
+        read_camera,
+        rectify_events,
+    )
 
     asked = rectify is not None
     if rectify is None:
@@ -83,13 +90,18 @@ def _rectification(ckpt: dict, calib, rectify: bool | None, size: tuple[int, int
     try:
         if source is None:
             raise CalibrationError("the checkpoint names no calibration")
-        maps = calibration_maps(find_camchain(source), need_right=False, sensor_size=size)
+        camchain = find_camchain(source)
+        maps = calibration_maps(camchain, need_right=False, sensor_size=size)
+        left = read_camera(camchain, "cam0")
+        # the depth as the raw camera's z, where the raw grid's GT (depth_image_raw) is
+        ratio = (raw_depth_ratio(left, maps.left_x, maps.left_y)
+                 if left.rectification_matrix is not None and left.projection_matrix is not None else None)
     except CalibrationError as exc:
         why = "--rectify was given" if asked else "the checkpoint was trained with rectify = true"
         raise ValueError(f"rectifying the events ({why}) needs the "
                          f"calibration folder's maps, of the events' size: {exc}; pass --calib with the "
                          "folder") from exc
-    return RawGrid(maps.left_x, maps.left_y), partial(rectify_events, map_x=maps.left_x, map_y=maps.left_y)
+    return RawGrid(maps.left_x, maps.left_y, ratio), partial(rectify_events, map_x=maps.left_x, map_y=maps.left_y)
 
 
 def _volume(ev, x0: int, y0: int, h: int, w: int, in_h: int, in_w: int, bins: int, t0: float, t1: float):
@@ -200,7 +212,8 @@ def predict_egodepth(checkpoint: str | os.PathLike, data_file: str | os.PathLike
                     extras["angular_velocity_rad_per_s"] = rotation_matrix_to_rotvec(r_rel)[0] / span
                     extras["linear_velocity"] = t_rel[0] / span
                     with np.errstate(divide="ignore"):  # zero disparity: infinite depth (scored as such)
-                        extras["depth_m"] = (cam.fx * baseline / disp[0, 0].numpy()).astype(np.float32)
+                        depth = cam.fx * baseline / disp[0, 0].numpy()
+                    extras["depth_m"] = (depth if grid is None else grid.depth(depth)).astype(np.float32)
                     extras["pose_euler_rad"] = pose[0, :3].numpy()
                     extras["pose_translation_m"] = pose[0, 3:].numpy()
             return network_record(t0, t1, e0, e1, flow, status, start, extras)

@@ -237,7 +237,14 @@ def _egomotion_solver(args, source):
     from cmax.flicker import FlickerFiltered
     from cmax.rectified import RectifiedEventSource, RectifiedSolver
     from cmax.stereo import StereoEgomotionSolver
-    from eval.calibration import CalibrationError, calibration_maps, read_camchain, read_camera, rectify_events
+    from eval.calibration import (
+        CalibrationError,
+        calibration_maps,
+        raw_depth_ratio,
+        read_camchain,
+        read_camera,
+        rectify_events,
+    )
 
     if args.calib is None:
         raise CliError(f"--method {args.method} needs --calib (the rectified camera calibration)")
@@ -288,7 +295,10 @@ def _egomotion_solver(args, source):
             attrs["baseline_m"] = right_cam.baseline_m
         if maps is not None:
             mx, my = (maps.right_x, maps.right_y) if camera_name == "right" else (maps.left_x, maps.left_y)
-            solver = RectifiedSolver(solver, partial(rectify_events, map_x=mx, map_y=my), mx, my)
+            # the depth as the raw camera's z, where the raw grid's GT (depth_image_raw) is
+            solver = RectifiedSolver(solver, partial(rectify_events, map_x=mx, map_y=my), mx, my,
+                                     raw_depth_ratio(calib, mx, my) if calib.rectification_matrix is not None
+                                     else None)
             attrs["rectified_events"] = True
     except (CameraError, CalibrationError) as exc:
         raise CliError(_calib_error(path, exc)) from exc
@@ -758,6 +768,10 @@ def _add_simulate(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, metavar="K", help="random seed (default 0)")
     p.add_argument("--camera-scale", type=float, default=1.0, metavar="F",
                    help="scale of the cameras' resolution and intrinsics (default 1: the DAVIS 346's 346 x 260)")
+    p.add_argument("--lens", choices=("pinhole", "mvsec"), default="pinhole",
+                   help="pinhole (default): rectified cameras, no distortion; mvsec: MVSEC's fisheye lenses on both "
+                        "cameras, the events, frames, GT flow and depth_image_raw on the raw grid, the lenses' "
+                        "calibration and rectification maps in NAME_calib/ (solve with --rectify)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--overwrite", action="store_true", help="replace an existing sequence of that name")
     p.add_argument("--list", action="store_true", help="list the scenes and exit")
@@ -786,13 +800,16 @@ def _run_simulate(args) -> int:
     if not (math.isfinite(args.camera_scale) and 0 < args.camera_scale <= 4):
         raise CliError(f"--camera-scale must be in (0, 4], got {args.camera_scale}")
     extra = {} if args.camera_scale == 1.0 else {"camera_scale": float(args.camera_scale)}
+    if args.lens != "pinhole":
+        extra["lens"] = args.lens
     name = args.name or f"sim_{args.scene}_s{args.seed}"
     _refuse_existing([Path(args.out) / f"{name}{suffix}" for suffix in ("_data.hdf5", "_gt.hdf5", "_calib")],
                      args.overwrite, "simulate")
     paths = simulate(args.scene, args.out, name=args.name, duration_s=float(args.duration), seed=int(args.seed),
                      progress=not args.no_progress, **extra)
     counts = paths.get("num_events", {})
-    print(f"cmax simulate: {args.scene}, {args.duration:g} s, seed {args.seed}: "
+    print(f"cmax simulate: {args.scene}, {args.duration:g} s, seed {args.seed}"
+          + ("" if args.lens == "pinhole" else f", {args.lens} lenses") + ": "
           + ", ".join(f"{side} {n} events" for side, n in counts.items()))
     for key in ("data", "gt", "calib_dir"):
         if key in paths:
@@ -941,6 +958,8 @@ def _add_predict(p: argparse.ArgumentParser) -> None:
     p.add_argument("--full-sensor", action="store_true",
                    help="run on the whole sensor (padded to a multiple of 16) instead of the central crop")
     p.add_argument("--camera", choices=("left", "right"), default="left", help="camera (default left)")
+    p.add_argument("--frame-step", type=int, default=1, metavar="S",
+                   help="first frames of the windows are 0, S, 2S, ... (default 1: every window; as cmax solve's)")
     p.add_argument("--model", choices=("flow", "egodepth"), default="flow",
                    help="flow: a flow-network checkpoint (default); egodepth: an egomotion + depth checkpoint "
                         "(writes angular_velocity_rad_per_s, linear_velocity [m/s], depth_m and the rigid flow; "
@@ -967,6 +986,8 @@ def _run_predict(args) -> int:
 
     if args.num_events is not None and args.num_events < 2:
         raise CliError(f"--num-events must be >= 2, got {args.num_events}")
+    if args.frame_step < 1:
+        raise CliError(f"--frame-step must be >= 1, got {args.frame_step}")
     if args.model == "flow" and args.calib is not None:
         raise CliError("--calib applies to --model egodepth")
     if args.model == "flow" and args.rectify is not None:
@@ -991,12 +1012,12 @@ def _run_predict(args) -> int:
 
             path = predict_egodepth(args.checkpoint, args.data, args.dt, args.out, num_events=args.num_events,
                                     region="full" if args.full_sensor else "crop", calib=args.calib,
-                                    rectify=args.rectify, resume=args.resume,
+                                    rectify=args.rectify, resume=args.resume, frame_step=args.frame_step,
                                     progress=not args.no_progress)
         else:
             path = predict(args.checkpoint, args.data, args.dt, args.out, num_events=args.num_events,
                            region="full" if args.full_sensor else "crop", camera=args.camera,
-                           resume=args.resume, progress=not args.no_progress)
+                           resume=args.resume, frame_step=args.frame_step, progress=not args.no_progress)
     except (CheckpointError, ValueError) as exc:
         raise CliError(str(exc)) from exc
     s = summarize(read_result(path, load_flow=False))

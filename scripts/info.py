@@ -135,7 +135,7 @@ def _checkpoint(path: Path) -> dict:
 
 
 def _calibration(path: Path) -> dict:
-    from eval.calibration import find_camchain, read_camchain
+    from eval.calibration import find_camchain, read_camchain, rectification_maps
 
     camchain = find_camchain(path)
     stereo = read_camchain(camchain)
@@ -148,6 +148,15 @@ def _calibration(path: Path) -> dict:
         if name == "right" and cam.projection_matrix is not None:
             p = np.asarray(cam.projection_matrix, dtype=np.float64)
             entry["baseline_m"] = float(-p[0, 3] / p[0, 0]) if p[0, 0] else None
+        if cam.projection_matrix is not None and cam.rectification_matrix is not None:
+            # how far the camchain's rectification moves a raw pixel: does a solve need --rectify?
+            mx, my = rectification_maps(cam)
+            h, w = mx.shape
+            yy, xx = np.mgrid[0:h, 0:w]
+            shift = np.hypot(mx - xx, my - yy)
+            shift = shift[np.isfinite(shift)]
+            if shift.size:
+                entry["rectification_shift_px"] = {"median": float(np.median(shift)), "max": float(shift.max())}
         cams[name] = entry
     folder = camchain.parent
     maps = [name for name in ("left_x", "left_y", "right_x", "right_y") if any(folder.glob(f"*{name}_map.txt"))]
@@ -324,7 +333,10 @@ def format_info(facts: dict) -> list[str]:
             fx, fy, cx, cy = e["intrinsics"]
             lines.append(f"  {cam}: {w} x {h} px (W x H), fx {fx:.2f}, fy {fy:.2f}, cx {cx:.2f}, cy {cy:.2f}; "
                          + ("rectified" if e["rectified"] else "no rectified projection")
-                         + (f", baseline {e['baseline_m']:.4f} m" if e.get("baseline_m") is not None else ""))
+                         + (f", baseline {e['baseline_m']:.4f} m" if e.get("baseline_m") is not None else "")
+                         + (f"; the rectification moves a raw pixel by {e['rectification_shift_px']['median']:.2f} px "
+                            f"(median), up to {e['rectification_shift_px']['max']:.2f} px"
+                            if "rectification_shift_px" in e else ""))
         return lines
     if kind == "evaluation":
         def value(v):

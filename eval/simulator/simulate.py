@@ -20,13 +20,16 @@ Timeline (relative time ``t`` in seconds, absolute = ``t_start_s + t``):
   the point seen at each pixel at ``ts[i]`` projected with the pose at ``ts[i+1]`` (the last one uses
   the pose one GT period later).
 
-The cameras are already rectified (no distortion): events are generated directly on the rectified
-pixel grid, the calibration folder holds identity rectification maps (``map_x[y, x] = x``), and a
-camchain with intrinsics ``(f, f, cx, cy)``, identity rectification matrices, the projection
-``P = [f 0 cx -f b*; 0 f cy 0; 0 0 1 0]`` (b* = baseline, right camera only), ``T_cn_cnm1`` = a shift
+By default (``lens="pinhole"``) the cameras are already rectified (no distortion): events are generated
+directly on the rectified pixel grid, the calibration folder holds identity rectification maps
+(``map_x[y, x] = x``), and a camchain with intrinsics ``(f, f, cx, cy)``, identity rectification matrices,
+the projection ``P = [f 0 cx -f b*; 0 f cy 0; 0 0 1 0]`` (b* = baseline, right camera only), ``T_cn_cnm1`` = a shift
 of -b along x, and equidistant coefficients fitted so that the equidistant model is a pinhole to
 < 0.01 px (:func:`pinhole_as_equidistant`; Kalibr's equidistant model with zero coefficients would be a
-fisheye), so both the maps and the camchain map raw to rectified as the identity.
+fisheye), so both the maps and the camchain map raw to rectified as the identity. ``lens="mvsec"`` gives
+both cameras MVSEC's fisheye lenses instead (:mod:`.lens`): events, frames, ``flow_dist`` and
+``depth_image_raw`` on the raw, distorted grid, ``depth_image_rect`` on the rectified one, and the lens's
+camchain and rectification maps in the calibration folder.
 """
 
 from __future__ import annotations
@@ -45,6 +48,7 @@ from .camera import (
     invert_pose,
 )
 from .dvs import DvsPixels, noise_events
+from .lens import LENSES, make_lenses, raw_flow_from_depth
 from .renderer import render
 from .scenes import Scene, add_flashing_lights, driving_street, indoor_room, rotation_room
 from .trajectories import (
@@ -91,6 +95,8 @@ class SimConfig:
     flow frame 1 into frame 0, as MVSEC's files do).
     Flashing: ``flash_hz``, ``flash_amp_log`` (lamp log-intensity amplitude), ``flash_global_amp_log``
     (amplitude added to every pixel), ``num_lamps``.
+    ``lens``: "pinhole" (rectified cameras, no distortion) or "mvsec" (MVSEC's fisheye lenses on both
+    cameras, the recording on the raw grid; :mod:`.lens`).
     ``progress``: show a tqdm progress bar.
     """
 
@@ -120,6 +126,7 @@ class SimConfig:
     flash_amp_log: float = 0.35
     flash_global_amp_log: float = 0.0
     num_lamps: int = 3
+    lens: str = "pinhole"
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -145,6 +152,8 @@ class SimConfig:
             raise ValueError("SimConfig.max_steps_per_chunk must be >= 1")
         if int(self.num_lamps) < 1:
             raise ValueError("SimConfig.num_lamps must be >= 1")
+        if self.lens not in LENSES:
+            raise ValueError(f"SimConfig.lens must be one of {sorted(LENSES)}, got {self.lens!r}")
         if not np.isfinite(self.t_start_s) or abs(self.t_start_s) > 1e8:
             raise ValueError("SimConfig.t_start_s must be finite and |t| <= 1e8 s (float64 microseconds)")
 
@@ -165,8 +174,11 @@ class SimResult:
     Attributes:
         events: {"left": (N, 4) float64 [x, y, t, p], "right": ...}, sorted by time.
         frames, frame_ts: {"left": (M, H, W) uint8, ...} and (M,) float64.
-        gt_ts: (F,) float64. depth: (F, H, W) float32 metres (NaN = none). pose: (F, 4, 4) T_world_cam.
-        flow_dist: (F, 2, H, W) float64 pixels.
+        gt_ts: (F,) float64. depth: (F, H, W) float32 metres on the rectified grid (NaN = none). pose: (F, 4,
+            4) T_world_cam.
+        flow_dist: (F, 2, H, W) float64 pixels, on the raw grid (the rectified one without a lens).
+        depth_raw: (F, H, W) float32 metres on the raw grid (the raw camera's z), or None without a lens.
+        lenses: ``{"left": Lens, "right": Lens}`` (:mod:`.lens`), or None without one.
         imu, imu_ts: (K, 6) ideal ``[ax, ay, az, wx, wy, wz]`` in the left camera frame (m/s^2, rad/s;
             see :meth:`~.trajectories.Trajectory.imu`) and (K,) times, or None.
         scene, trajectory, config, rig: what produced it. render_steps: number of render steps.
@@ -187,6 +199,8 @@ class SimResult:
     info: dict = field(default_factory=dict)
     imu: np.ndarray | None = None
     imu_ts: np.ndarray | None = None
+    depth_raw: np.ndarray | None = None
+    lenses: dict | None = None
 
 
 def list_scenes() -> list[str]:
@@ -225,23 +239,28 @@ def build_scene(scene: str, duration_s: float, seed: int = 0,
 
 
 def _max_motion_px(camera: PinholeCamera, depth: np.ndarray, T0: np.ndarray, T1: np.ndarray,
-                   stride: int = 6, percentile: float = 99.0) -> float:
-    """Large displacement (pixels; the ``percentile`` of a pixel subsample's 3-D points) between poses."""
+                   stride: int = 6, percentile: float = 99.0, lens=None, gain: float = 1.0) -> float:
+    """Large displacement (pixels; the ``percentile`` of a pixel subsample's 3-D points) between poses.
+    With a ``lens`` the pixels see through its points, and the rectified displacement times ``gain`` (the
+    lens's :meth:`~.lens.Lens.raw_gain`) bounds the raw one."""
     Z = depth[::stride, ::stride]
-    yy, xx = np.mgrid[0:camera.height:stride, 0:camera.width:stride].astype(np.float64)
+    if lens is None:
+        yy, xx = np.mgrid[0:camera.height:stride, 0:camera.width:stride].astype(np.float64)
+    else:
+        xx, yy = (m[::stride, ::stride] for m in lens.maps)
     ok = np.isfinite(Z)
     if not ok.any():
         # no surface: rotation bound from the relative rotation angle
         R = (invert_pose(T1) @ T0)[:3, :3]
         ang = np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))
-        return float(ang * camera.f * 2)
+        return float(ang * camera.f * 2 * gain)
     Z, xx, yy = Z[ok], xx[ok], yy[ok]
     P = np.stack([(xx - camera.cx) / camera.f * Z, (yy - camera.cy) / camera.f * Z, Z], axis=1)
     T = invert_pose(T1) @ T0
     Q = P @ T[:3, :3].T + T[:3, 3]
     z = np.maximum(Q[:, 2], 0.05)
     d = np.hypot(camera.f * Q[:, 0] / z + camera.cx - xx, camera.f * Q[:, 1] / z + camera.cy - yy)
-    return float(np.percentile(d, percentile))
+    return float(np.percentile(d, percentile)) * gain
 
 
 def _to_uint8(L: np.ndarray) -> np.ndarray:
@@ -261,6 +280,9 @@ def run_simulation(scene: str, duration_s: float = 4.0, seed: int = 0,
     cam = rig.camera
     H, W = cam.shape
     t_start = float(config.t_start_s)
+    lenses = make_lenses(config.lens, rig)
+    pts = {s: None if lenses is None else lenses[s].points for s in ("left", "right")}
+    gain = 1.0 if lenses is None else max(lens.raw_gain() for lens in lenses.values())
 
     def poses(t):
         Tl = traj.pose(t)
@@ -274,7 +296,7 @@ def run_simulation(scene: str, duration_s: float = 4.0, seed: int = 0,
     base_prev, A_prev, L_prev = {}, {}, {}
     Tl, Tr = poses(0.0)
     for side, T in (("left", Tl), ("right", Tr)):
-        render(sc, cam, T, 0.0, out_L=L_new[side], out_Z=Z_buf, out_A=A_new[side])
+        render(sc, cam, T, 0.0, out_L=L_new[side], out_Z=Z_buf, out_A=A_new[side], points=pts[side])
         if side == "left":
             depth_prev = Z_buf.copy()
         L_prev[side] = L_new[side].copy()
@@ -336,8 +358,8 @@ def run_simulation(scene: str, duration_s: float = 4.0, seed: int = 0,
             ta, tb = float(chunk_edges[c]), float(chunk_edges[c + 1])
             if tb <= ta:
                 continue
-            need = _max_motion_px(cam, depth_prev, traj.pose(ta), traj.pose(tb),
-                                  percentile=config.motion_percentile) / config.max_px_per_step
+            need = _max_motion_px(cam, depth_prev, traj.pose(ta), traj.pose(tb), percentile=config.motion_percentile,
+                                  lens=None if lenses is None else lenses["left"], gain=gain) / config.max_px_per_step
             n = int(min(max(np.ceil(need), 1), config.max_steps_per_chunk))
             t_steps = ta + (tb - ta) * np.arange(1, n + 1) / n
             t_steps[-1] = tb
@@ -347,7 +369,7 @@ def run_simulation(scene: str, duration_s: float = 4.0, seed: int = 0,
                 ts = float(ts)
                 Tl, Tr = poses(ts)
                 for side, T in (("left", Tl), ("right", Tr)):
-                    render(sc, cam, T, ts, out_L=L_new[side], out_Z=Z_buf, out_A=A_new[side])
+                    render(sc, cam, T, ts, out_L=L_new[side], out_Z=Z_buf, out_A=A_new[side], points=pts[side])
                     if side == "left":
                         depth_prev[:] = Z_buf
                     advance(side, t_prev, ts, buf[side])
@@ -390,9 +412,9 @@ def run_simulation(scene: str, duration_s: float = 4.0, seed: int = 0,
         frames["right"] = np.empty((n_frames, H, W), np.uint8)
     for i, t in enumerate(frame_t):
         Tl, Tr = poses(float(t))
-        frames["left"][i] = _to_uint8(render(sc, cam, Tl, float(t))[0])
+        frames["left"][i] = _to_uint8(render(sc, cam, Tl, float(t), points=pts["left"])[0])
         if config.right_frames:
-            frames["right"][i] = _to_uint8(render(sc, cam, Tr, float(t))[0])
+            frames["right"][i] = _to_uint8(render(sc, cam, Tr, float(t), points=pts["right"])[0])
 
     # ---- ground truth (left camera)
     n_gt = int(np.floor(duration_s * config.gt_rate_hz + 1e-9)) + 1
@@ -400,10 +422,20 @@ def run_simulation(scene: str, duration_s: float = 4.0, seed: int = 0,
     gt_pose = traj.poses(gt_t)
     depth = np.empty((n_gt, H, W), np.float32)
     flow = np.empty((n_gt, 2, H, W))
+    depth_raw = None if lenses is None else np.empty((n_gt, H, W), np.float32)
+    if lenses is not None:
+        from eval.calibration import raw_depth_ratio
+
+        z_ratio = raw_depth_ratio(lenses["left"].calibration, *lenses["left"].maps)
     for i in range(n_gt):
         Z = render(sc, cam, gt_pose[i], float(gt_t[i]))[1]
         depth[i] = Z
-        flow[i] = flow_from_depth(cam, Z, gt_pose[i], gt_pose[i + 1])
+        if lenses is None:
+            flow[i] = flow_from_depth(cam, Z, gt_pose[i], gt_pose[i + 1])
+        else:  # the raw pixels' rectified depth, then the raw camera's
+            Zq = render(sc, cam, gt_pose[i], float(gt_t[i]), points=pts["left"])[1]
+            depth_raw[i] = Zq * z_ratio
+            flow[i] = raw_flow_from_depth(lenses["left"], cam.f, cam.cx, cam.cy, Zq, gt_pose[i], gt_pose[i + 1])
     if config.flow_frame0_quirk and n_gt > 1:
         flow[0] = flow[1]
 
@@ -414,7 +446,8 @@ def run_simulation(scene: str, duration_s: float = 4.0, seed: int = 0,
 
     return SimResult(events, frames, t_start + frame_t, t_start + gt_t[:n_gt], depth, gt_pose[:n_gt], flow,
                      sc, traj, config, rig, steps_total,
-                     {"scene": scene, "seed": int(seed), "duration_s": duration_s}, imu, imu_ts)
+                     {"scene": scene, "seed": int(seed), "duration_s": duration_s, "lens": config.lens}, imu, imu_ts,
+                     depth_raw, lenses)
 
 
 def pinhole_as_equidistant(camera: PinholeCamera) -> np.ndarray:
@@ -433,9 +466,13 @@ def pinhole_as_equidistant(camera: PinholeCamera) -> np.ndarray:
     return k
 
 
-def _calibration(rig: StereoRig):
-    from eval.calibration import CameraCalibration, StereoCalibration
+def _calibration(rig: StereoRig, lenses: dict | None = None):
+    from eval.calibration import CameraCalibration, StereoCalibration, stereo_extrinsics_from_rectification
 
+    if lenses is not None:
+        left, right = lenses["left"].calibration, lenses["right"].calibration
+        right = replace(right, T_cn_cnm1=stereo_extrinsics_from_rectification(left, right))
+        return StereoCalibration(left, right)
     cam = rig.camera
     P_left = np.array([[cam.f, 0.0, cam.cx, 0.0], [0.0, cam.f, cam.cy, 0.0], [0.0, 0.0, 1.0, 0.0]])
     P_right = P_left.copy()
@@ -464,7 +501,8 @@ def write_result(result: SimResult, out_dir, name: str) -> dict:
     remove_stale_temps(final)  # of killed runs (``.NAME.PID.*.tmp`` of processes that no longer run)
     # every array as written, uncompressed (the frames and GT are written lzf-compressed: an upper bound);
     # HDF5 can crash the process on a full disk, so it is checked first
-    arrays = [*result.events.values(), *result.frames.values(), result.depth, result.flow_dist, result.pose]
+    arrays = [*result.events.values(), *result.frames.values(), result.depth, result.flow_dist, result.pose,
+              *([] if result.depth_raw is None else [result.depth_raw])]
     require_free(final / name, sum(int(np.asarray(a).nbytes) for a in arrays), "the simulated sequence (uncompressed)")
     tmp = Path(tempfile.mkdtemp(prefix=temp_prefix(name), suffix=".tmp", dir=final))
     try:
@@ -512,11 +550,14 @@ def _write_result_files(result: SimResult, out: Path, name: str) -> dict:
     gt_path = write_mvsec_gt(out / f"{name}_gt.hdf5", depth_image_rect=result.depth,
                              depth_image_rect_ts=result.gt_ts, pose=result.pose, pose_ts=result.gt_ts,
                              flow_dist=result.flow_dist, flow_dist_ts=result.gt_ts,
-                             odometry=result.pose, odometry_ts=result.gt_ts)
+                             odometry=result.pose, odometry_ts=result.gt_ts, depth_image_raw=result.depth_raw)
     calib_dir = out / f"{name}_calib"
-    camchain = write_camchain(calib_dir / f"camchain-imucam-{name}.yaml", _calibration(result.rig))
-    xx, yy = result.rig.camera.pixel_grid()
-    maps = write_rectification_maps(calib_dir, name, xx, yy, xx, yy)
+    camchain = write_camchain(calib_dir / f"camchain-imucam-{name}.yaml", _calibration(result.rig, result.lenses))
+    if result.lenses is None:
+        xx, yy = result.rig.camera.pixel_grid()
+        maps = write_rectification_maps(calib_dir, name, xx, yy, xx, yy)
+    else:
+        maps = write_rectification_maps(calib_dir, name, *result.lenses["left"].maps, *result.lenses["right"].maps)
     return {"data": Path(data_path), "gt": Path(gt_path), "calib_dir": calib_dir, "camchain": Path(camchain),
             "rectification_maps": [Path(m) for m in maps]}
 

@@ -1,0 +1,277 @@
+"""The simulator's fisheye lenses (``SimConfig(lens="mvsec")``, ``cmax simulate --lens mvsec``): rendering at
+arbitrary pixel positions, the raw grid's exact GT (flow, ``depth_image_raw``) checked through the raw camera
+model by hand, the written calibration, and ``cmax solve --rectify`` end to end on a distorted recording."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from cmax.loss_kernels import polarity_channel, timestamp_loss
+from cmax.rectified import RawGrid
+from eval.calibration import (
+    MVSEC_INDOOR_FLYING_LEFT,
+    distort_equidistant,
+    extrinsics_mismatch,
+    raw_depth_ratio,
+    raw_to_rectified,
+    read_camchain,
+    read_rectification_maps,
+    undistort_equidistant,
+)
+from eval.simulator import SimConfig, build_scene, run_simulation, simulate
+from eval.simulator.camera import PinholeCamera, invert_pose
+from eval.simulator.lens import make_lenses
+from eval.simulator.renderer import PixelPoints, render
+from tests.eval.test_simulator import _naive_depth
+
+LENS = SimConfig(camera_scale=0.3, speed_scale=2.0, lens="mvsec", progress=False)
+
+
+@pytest.fixture(scope="module")
+def fisheye():
+    return run_simulation("indoor_flying", 0.3, seed=0, config=LENS)
+
+
+def test_points_render_the_rays_through_them():
+    sc, traj = build_scene("indoor_flying", 1.0, 3)
+    cam = SimConfig(camera_scale=0.3).camera
+    T = traj.pose(0.21)
+    xx, yy = cam.pixel_grid()
+    L0, Z0 = (a.copy() for a in render(sc, cam, T, 0.21))
+    # the pixel grid itself: the same image (to rounding; the grid path is the exact one)
+    L1, Z1 = render(sc, cam, T, 0.21, points=PixelPoints(xx, yy))
+    np.testing.assert_allclose(L1, L0, atol=1e-9)
+    np.testing.assert_allclose(Z1, Z0, atol=1e-9)
+    # the grid shifted by (0.3, -0.2) px sees what a camera whose principal point moved by (-0.3, +0.2) sees
+    moved = PinholeCamera(cam.width, cam.height, cam.f, cam.cx - 0.3, cam.cy + 0.2)
+    L2, Z2 = (a.copy() for a in render(sc, moved, T, 0.21))
+    L3, Z3 = render(sc, cam, T, 0.21, points=PixelPoints(xx + 0.3, yy - 0.2))
+    np.testing.assert_allclose(Z3, Z2, atol=1e-9)
+    np.testing.assert_allclose(L3, L2, atol=1e-9)
+    # the MVSEC lens's points, wider than the image (its corners see beyond the rectified frame): each
+    # depth against a naive ray cast through that point
+    lens = make_lenses("mvsec", SimConfig(camera_scale=0.3).rig)["left"]
+    qx, qy = lens.maps
+    assert qx.min() < -5 and qx.max() > cam.width + 5
+    _, Zq = render(sc, cam, T, 0.21, points=lens.points)
+    rng = np.random.default_rng(1)
+    for r, c in zip(rng.integers(0, cam.height, 40), rng.integers(0, cam.width, 40), strict=True):
+        ref = _naive_depth(sc, cam, T, qx[r, c], qy[r, c])
+        assert (np.isnan(ref) and np.isnan(Zq[r, c])) or abs(Zq[r, c] - ref) < 1e-9
+
+
+def test_pixel_points_checks():
+    with pytest.raises(ValueError, match="both be"):
+        PixelPoints(np.zeros((3, 4)), np.zeros((4, 3)))
+    q = np.zeros((3, 4))
+    q[1, 2] = np.nan
+    with pytest.raises(ValueError, match="finite"):
+        PixelPoints(q, np.zeros((3, 4)))
+    with pytest.raises(ValueError, match="lens"):
+        SimConfig(lens="wide")
+
+
+def _raw_project(cal, X_raw):
+    """Raw pixel of raw-camera points (..., 3), by hand: K distort(x / z)."""
+    fx, fy, cx, cy = cal.intrinsics
+    xd, yd = distort_equidistant(X_raw[..., 0] / X_raw[..., 2], X_raw[..., 1] / X_raw[..., 2], cal.distortion_coeffs)
+    return fx * xd + cx, fy * yd + cy
+
+
+def test_raw_gt_flow_and_depth_through_the_raw_camera(fisheye):
+    """``depth_image_raw`` back-projected through the raw camera, moved by the poses and projected through
+    the raw camera again: ``flow_dist``; the same point seen through the rectified camera: the maps and
+    ``depth_image_rect``."""
+    r = fisheye
+    cal = r.lenses["left"].calibration
+    cam = r.rig.camera
+    R = cal.rectification_matrix
+    fx, fy, cx, cy = cal.intrinsics
+    i = 2
+    Zr = r.depth_raw[i].astype(np.float64)
+    ys, xs = np.nonzero(np.isfinite(Zr))
+    sel = np.random.default_rng(0).choice(len(xs), 60, replace=False)
+    xs, ys = xs[sel].astype(np.float64), ys[sel].astype(np.float64)
+    xn, yn = undistort_equidistant((xs - cx) / fx, (ys - cy) / fy, cal.distortion_coeffs)
+    X_raw = np.stack([xn, yn, np.ones_like(xn)], axis=1) * Zr[ys.astype(int), xs.astype(int)][:, None]
+    # raw frame -> rectified frame (X_rect = R X_raw) -> the world by the rectified left camera's pose
+    X_rect = X_raw @ R.T
+    mx, my = r.lenses["left"].maps
+    iy, ix = ys.astype(int), xs.astype(int)
+    np.testing.assert_allclose(cam.f * X_rect[:, 0] / X_rect[:, 2] + cam.cx, mx[iy, ix], atol=1e-3)
+    np.testing.assert_allclose(cam.f * X_rect[:, 1] / X_rect[:, 2] + cam.cy, my[iy, ix], atol=1e-3)
+    T0 = r.trajectory.pose(r.gt_ts[i] - r.config.t_start_s)
+    T1 = r.trajectory.pose(r.gt_ts[i + 1] - r.config.t_start_s)
+    T_10 = invert_pose(T1) @ T0
+    X1_raw = (X_rect @ T_10[:3, :3].T + T_10[:3, 3]) @ R  # R^T X, row-wise
+    px, py = _raw_project(cal, X1_raw)
+    # float32 depth in the GT: compare loosely
+    np.testing.assert_allclose(r.flow_dist[i, 0][iy, ix], px - xs, atol=5e-4)
+    np.testing.assert_allclose(r.flow_dist[i, 1][iy, ix], py - ys, atol=5e-4)
+    assert np.median(np.hypot(*r.flow_dist[i][:, iy, ix])) > 0.2
+    assert np.all(r.flow_dist[i][:, ~np.isfinite(r.depth_raw[i])] == 0)
+    # the rectified depth image at the rectified point of a pixel inside a surface: the same z
+    qx, qy = cam.f * X_rect[:, 0] / X_rect[:, 2] + cam.cx, cam.f * X_rect[:, 1] / X_rect[:, 2] + cam.cy
+    near = (np.abs(qx - np.rint(qx)) < 0.05) & (np.abs(qy - np.rint(qy)) < 0.05)
+    near &= (qx >= 0) & (qx <= cam.width - 1) & (qy >= 0) & (qy <= cam.height - 1)
+    zr = r.depth[i][np.rint(qy[near]).astype(int), np.rint(qx[near]).astype(int)]
+    close = np.abs(zr - X_rect[near, 2]) < 0.05 * X_rect[near, 2]
+    assert close.sum() >= 0.8 * near.sum()
+
+
+def test_raw_events_are_sharpened_by_the_raw_gt_flow(fisheye):
+    r = fisheye
+    ev = r.events["left"]
+    assert set(np.unique(ev[:, 0] % 1)) == {0.0}  # raw events on integer pixels
+    for i in (1, 3):
+        t0, t1 = r.gt_ts[i], r.gt_ts[i + 1]
+        w = ev[(ev[:, 2] >= t0) & (ev[:, 2] < t1)]
+        x, y = w[:, 0].astype(int), w[:, 1].astype(int)
+        u, v = r.flow_dist[i, 0][y, x], r.flow_dist[i, 1][y, x]
+        args = (w[:, 0], w[:, 1], (w[:, 2] - t0) / (t1 - t0), polarity_channel(w[:, 3]))
+
+        def loss(a, b, args=args):
+            return timestamp_loss(*args, a, b, r.rig.camera.shape, grad=False)
+
+        best = loss(u, v)
+        assert best < 0.93 * loss(0 * u, 0 * v)
+        assert best < loss(0.5 * u, 0.5 * v) and best < loss(1.5 * u, 1.5 * v)
+
+
+def test_raw_depth_ratio_is_the_raw_cameras_z():
+    cal = MVSEC_INDOOR_FLYING_LEFT
+    mx, my = raw_to_rectified(cal, np.array([0.0, 173.0, 345.0]), np.array([0.0, 130.0, 259.0]))
+    ratio = raw_depth_ratio(cal, mx, my)
+    f, cx, cy = cal.projection_matrix[0, 0], cal.projection_matrix[0, 2], cal.projection_matrix[1, 2]
+    X_rect = np.stack([(mx - cx) / f, (my - cy) / f, np.ones(3)], axis=1) * 7.0
+    np.testing.assert_allclose(ratio, (X_rect @ cal.rectification_matrix)[:, 2] / 7.0, rtol=1e-12)
+    assert np.all(np.abs(ratio - 1) < 0.02) and np.ptp(ratio) > 0.001
+    # identity rectification: 1
+    sim = read_camchain_of_pinhole()
+    np.testing.assert_array_equal(raw_depth_ratio(sim.left), 1.0)
+    # RawGrid: the inverse depth over the ratio, a depth times it
+    yy, xx = np.mgrid[0:2, 0:2].astype(np.float64)
+    ratio = np.array([[1.0, 1.25], [0.8, 1.0]])
+    grid = RawGrid(xx, yy, ratio)
+    np.testing.assert_allclose(grid.inverse_depth(np.full((2, 2), 2.0)), 2.0 / ratio)
+    np.testing.assert_allclose(grid.depth(np.full((2, 2), 2.0)), 2.0 * ratio)
+    np.testing.assert_array_equal(RawGrid(xx, yy).inverse_depth(np.full((2, 2), 2.0)), 2.0)
+    with pytest.raises(ValueError, match="depth_ratio"):
+        RawGrid(xx, yy, np.array([[1.0, 0.0], [1.0, 1.0]]))
+
+
+def read_camchain_of_pinhole():
+    from eval.simulator.simulate import _calibration
+
+    return _calibration(SimConfig(camera_scale=0.3).rig)
+
+
+@pytest.fixture(scope="module")
+def fisheye_files(tmp_path_factory):
+    """Two 0.6 s indoor_flying sequences at half resolution, seed 0: MVSEC's fisheye lenses and the pinhole."""
+    out = tmp_path_factory.mktemp("lens")
+    kw = dict(duration_s=0.6, seed=0, progress=False, camera_scale=0.5)
+    return {"mvsec": simulate("indoor_flying", out, name="fish", lens="mvsec", **kw),
+            "pinhole": simulate("indoor_flying", out, name="pin", **kw)}
+
+
+def test_written_lens_calibration(fisheye_files):
+    paths = fisheye_files["mvsec"]
+    stereo = read_camchain(paths["camchain"])
+    maps = read_rectification_maps(paths["calib_dir"], "fish")
+    assert stereo.left.resolution == (173, 130) and maps.left_x.shape == (130, 173)
+    # the maps are the camchain's own rectification of every raw pixel, both cameras
+    yy, xx = np.mgrid[0:130, 0:173].astype(np.float64)
+    for cal, mx, my in ((stereo.left, maps.left_x, maps.left_y), (stereo.right, maps.right_x, maps.right_y)):
+        qx, qy = raw_to_rectified(cal, xx, yy)
+        np.testing.assert_allclose(mx, qx, atol=1e-9)
+        np.testing.assert_allclose(my, qy, atol=1e-9)
+        assert np.abs(mx - xx).max() > 10  # a real distortion, not the identity
+    np.testing.assert_allclose(stereo.left.intrinsics[0], 226.38018519795807 * 0.5)
+    assert extrinsics_mismatch(stereo) is None
+    assert abs(stereo.baseline_m - 0.0999) < 1e-9
+
+
+def _cli(capsys, *argv):
+    from scripts.cli import main
+
+    rc = main([str(a) for a in argv])
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+def test_solve_rectify_on_a_fisheye_recording(fisheye_files, tmp_path, capsys):
+    """On the fisheye file, ``--rectify`` scores as the pinhole file does; without it the solver models raw
+    pixels as rectified ones and does worse. The 6-DoF methods run on the rectified events too (they once
+    failed on events half a pixel left of the border)."""
+    arre, aee = {}, {}
+    cases = (("pinhole", "pin", ()), ("mvsec", "rect", ("--rectify",)), ("mvsec", "raw", ()))
+    for lens, tag, extra in cases:
+        paths = fisheye_files[lens]
+        pred = tmp_path / f"{tag}.h5"
+        rc, _, err = _cli(capsys, "solve", paths["data"], "--out", pred, "--method", "rotation", "--calib",
+                          paths["calib_dir"], "--dt", 4, "--frame-step", 2, "--no-progress", *extra)
+        assert rc == 0, err
+        rc, _, err = _cli(capsys, "evaluate", "--data", paths["data"], "--gt", paths["gt"], "--pred", pred, "--dt", 4,
+                          "--out", tmp_path / f"ev_{tag}", "--no-progress", "--all-windows", "--figures", 0)
+        assert rc == 0, err
+        m = json.loads((tmp_path / f"ev_{tag}" / "metrics.json").read_text())
+        arre[tag], aee[tag] = m["rotation"]["arre_rad"], m["sequence_metrics"]["aee"]
+    # measured: ARRE 0.0028 / 0.0031 / 0.0101 rad and flow AEE 0.30 / 0.40 / 1.12 px (pinhole / --rectify / raw)
+    assert arre["rect"] < 1.3 * arre["pin"] and arre["rect"] < 0.5 * arre["raw"], arre
+    assert aee["rect"] < 0.5 * aee["raw"], aee
+    paths = fisheye_files["mvsec"]
+    for method in ("egomotion", "stereo-egomotion"):
+        pred = tmp_path / f"{method}.h5"
+        rc, _, err = _cli(capsys, "solve", paths["data"], "--out", pred, "--method", method, "--calib",
+                          paths["calib_dir"], "--dt", 4, "--frame-step", 3, "--no-progress", "--rectify")
+        assert rc == 0, err
+        from cmax.result_file import read_result
+
+        res = read_result(pred, load_flow=False)
+        assert not any(s.startswith("error") for s in res.status), res.status
+        assert "ok" in res.status
+
+
+def test_egodepth_network_trains_and_predicts_on_rectified_fisheye_events(fisheye_files, tmp_path, capsys):
+    """``rectify = true`` training and prediction on the fisheye file: the depth and flow come back on the raw
+    grid, finite where the network saw events; ``cmax info`` says how far the lens's maps move a pixel."""
+    from cmax.result_file import read_result
+
+    paths = fisheye_files["mvsec"]
+    cfg = tmp_path / "ego.toml"
+    cfg.write_text('[train]\nnum_events = 800\ncrop = [48, 64]\nnum_bins = 5\nbatch_size = 2\nsteps = 1\n'
+                   'census_window = 3\nrectify = true\n')
+    run = tmp_path / "run"
+    rc, _, err = _cli(capsys, "train", "--model", "egodepth", "--data", paths["data"], "--out", run, "--config", cfg,
+                      "--calib", paths["calib_dir"], "--no-progress", "--threads", 1)
+    assert rc == 0, err
+    out = tmp_path / "pred.h5"
+    rc, _, err = _cli(capsys, "predict", "--model", "egodepth", "--checkpoint", run / "checkpoint.pt", "--data",
+                      paths["data"], "--dt", 4, "--frame-step", 3, "--out", out, "--no-progress")
+    assert rc == 0, err
+    res = read_result(out)
+    assert res.attrs["rectified_events"] and "ok" in res.status
+    k = res.status.index("ok")
+    assert res.extras["depth_m"][k].shape == (130, 173) and np.isfinite(res.extras["depth_m"][k]).mean() > 0.5
+    rc, stdout, err = _cli(capsys, "info", paths["calib_dir"], "--json")
+    assert rc == 0, err
+    shift = json.loads(stdout)["cameras"]["left"]["rectification_shift_px"]
+    assert 2 < shift["median"] < 10 and shift["max"] > 30
+
+
+def test_cli_simulate_lens(tmp_path, capsys):
+    import h5py
+
+    rc, stdout, err = _cli(capsys, "simulate", "rotation", "--out", tmp_path, "--duration", 0.05, "--camera-scale",
+                           0.25, "--lens", "mvsec", "--no-progress")
+    assert rc == 0, err
+    assert "seed 0, mvsec lenses:" in stdout
+    with h5py.File(tmp_path / "sim_rotation_s0_gt.hdf5") as f:
+        assert f["davis/left/depth_image_raw"].shape == f["davis/left/depth_image_rect"].shape
+    with pytest.raises(SystemExit) as stop:
+        _cli(capsys, "simulate", "rotation", "--out", tmp_path / "b", "--lens", "wide")
+    assert stop.value.code == 2 and "invalid choice: 'wide'" in capsys.readouterr().err
