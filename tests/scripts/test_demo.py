@@ -131,8 +131,9 @@ def test_demo_rerun_reuses_the_cache_with_identical_numbers(demo_run, checkpoint
 
 def test_demo_on_a_folder_laid_out_like_mvsec(checkpoint, tmp_path, capsys):
     root = tmp_path / "mvsec"
+    # with MVSEC's fisheye lenses, as the real recordings are (its events on the raw grid)
     sim = simulate("indoor_flying", root, name="indoor_flying1", duration_s=0.25, seed=2, progress=False,
-                   camera_scale=0.5)
+                   camera_scale=0.5, lens="mvsec")
     shutil.move(str(sim["calib_dir"]), str(root / "indoor_flying_calib"))
     out = tmp_path / "out"
     rc = main(["demo", "--mvsec", str(root), "--out", str(out), "--checkpoint", str(checkpoint), "--jobs", "1",
@@ -146,7 +147,9 @@ def test_demo_on_a_folder_laid_out_like_mvsec(checkpoint, tmp_path, capsys):
     from cmax.result_file import read_result
 
     # the calibration folder has rectification maps: the egomotion solvers ran on rectified events
-    assert read_result(out / "runs" / "indoor_flying1" / "egomotion_dt4.h5", load_flow=False).attrs["rectified_events"]
+    ego = read_result(out / "runs" / "indoor_flying1" / "egomotion_dt4.h5", load_flow=False)
+    assert ego.attrs["rectified_events"] and "ok" in ego.status
+    assert not any(s.startswith("error") for s in ego.status), ego.status
     assert not (out / "davis346_flow.h5").exists()  # the real recording belongs to the simulated default
     assert sorted(p.name for p in (out / "figures").glob("*_comparison.png")) == [
         "indoor_flying1_dt1_comparison.png", "indoor_flying1_dt4_comparison.png"]
