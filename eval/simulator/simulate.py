@@ -241,26 +241,31 @@ def build_scene(scene: str, duration_s: float, seed: int = 0,
 def _max_motion_px(camera: PinholeCamera, depth: np.ndarray, T0: np.ndarray, T1: np.ndarray,
                    stride: int = 6, percentile: float = 99.0, lens=None, gain: float = 1.0) -> float:
     """Large displacement (pixels; the ``percentile`` of a pixel subsample's 3-D points) between poses.
-    With a ``lens`` the pixels see through its points, and the rectified displacement times ``gain`` (the
-    lens's :meth:`~.lens.Lens.raw_gain`) bounds the raw one."""
+    With a ``lens`` the pixels see through its points and the displacement is the raw grid's (the moved
+    point taken back through the lens); ``gain`` (the lens's :meth:`~.lens.Lens.raw_gain`) scales the
+    rotation bound used when no pixel sees a surface."""
     Z = depth[::stride, ::stride]
-    if lens is None:
-        yy, xx = np.mgrid[0:camera.height:stride, 0:camera.width:stride].astype(np.float64)
-    else:
-        xx, yy = (m[::stride, ::stride] for m in lens.maps)
+    yy, xx = np.mgrid[0:camera.height:stride, 0:camera.width:stride].astype(np.float64)
+    qx, qy = (xx, yy) if lens is None else (m[::stride, ::stride] for m in lens.maps)
     ok = np.isfinite(Z)
     if not ok.any():
         # no surface: rotation bound from the relative rotation angle
         R = (invert_pose(T1) @ T0)[:3, :3]
         ang = np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))
         return float(ang * camera.f * 2 * gain)
-    Z, xx, yy = Z[ok], xx[ok], yy[ok]
-    P = np.stack([(xx - camera.cx) / camera.f * Z, (yy - camera.cy) / camera.f * Z, Z], axis=1)
+    Z, xx, yy, qx, qy = Z[ok], xx[ok], yy[ok], qx[ok], qy[ok]
+    P = np.stack([(qx - camera.cx) / camera.f * Z, (qy - camera.cy) / camera.f * Z, Z], axis=1)
     T = invert_pose(T1) @ T0
     Q = P @ T[:3, :3].T + T[:3, 3]
     z = np.maximum(Q[:, 2], 0.05)
-    d = np.hypot(camera.f * Q[:, 0] / z + camera.cx - xx, camera.f * Q[:, 1] / z + camera.cy - yy)
-    return float(np.percentile(d, percentile)) * gain
+    x1, y1 = camera.f * Q[:, 0] / z + camera.cx, camera.f * Q[:, 1] / z + camera.cy
+    if lens is not None:
+        from eval.calibration import rectified_to_raw
+
+        x1, y1 = rectified_to_raw(lens.calibration, x1, y1)
+    d = np.hypot(x1 - xx, y1 - yy)
+    d = d[np.isfinite(d)]
+    return float(np.percentile(d, percentile)) if d.size else float("inf")
 
 
 def _to_uint8(L: np.ndarray) -> np.ndarray:
