@@ -310,7 +310,8 @@ def raw_depth_ratio(cal: CameraCalibration, map_x=None, map_y=None) -> np.ndarra
     """``Z_raw / Z_rect`` (H, W) of the point each raw pixel sees: its z in the raw camera frame over its z
     in the rectified one (``X_rect = R X_raw``), from the pixel's rectified position ``(map_x, map_y)``
     (default :func:`rectification_maps`) through ``P``. 1 everywhere when ``R`` is the identity; within
-    about 1 % of it on MVSEC's cameras (R turns them by about 0.9 degrees)."""
+    about 1 % of it on MVSEC's indoor_flying cameras (0.989-1.011 left, 0.994-1.005 right; their R turn by
+    0.94 and 0.37 degrees)."""
     r, p = cal._require_rectification()
     if map_x is None or map_y is None:
         map_x, map_y = rectification_maps(cal)

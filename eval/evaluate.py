@@ -569,9 +569,10 @@ def _depth_frame(inp: _Inputs, k: int, key: str, dts: np.ndarray, half: float, r
 def _depth_times(inp: _Inputs):
     """(GT depth timestamps, half their median spacing, whether they are ``depth_image_raw``'s), or None
     without GT depth. The raw grid's GT is preferred: the predictions and the event mask are indexed by
-    the events' own pixels (``--rectify``'s outputs are moved back to that grid; on the simulator's files,
-    which hold only ``depth_image_rect``, the rectification is the identity; on MVSEC's it moves a pixel
-    by up to tens of pixels)."""
+    the events' own pixels (``--rectify``'s outputs are moved back to that grid). The simulator's pinhole
+    files hold only ``depth_image_rect``, and their rectification is the identity; its ``--lens mvsec``
+    files, like MVSEC's, hold ``depth_image_raw`` too, and their rectification moves a pixel by up to tens
+    of pixels."""
     if not isinstance(inp.gt, MvsecGT):
         return None
     raw = inp.gt.has("depth_image_raw")

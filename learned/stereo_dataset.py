@@ -8,9 +8,10 @@ index]``; that class's :meth:`~learned.dataset.EventWindowDataset.locate` is reu
 both cameras' events are cropped by the **same** window (rectified cameras share the pixel grid),
 both volumes span ``[t0, t1]`` and both use ``tau = (t - t0) / (t1 - t0)``.
 
-Coordinates must be **rectified**: the simulator's events already are (identity rectification);
-real MVSEC events are rectified by the ``rectify`` callables (``{"left": f, "right": g}``, each
-``Events -> Events``, e.g. :func:`eval.calibration.rectify_events` with the scene's maps bound).
+Coordinates must be **rectified**: the simulator's pinhole events already are (identity rectification);
+its ``--lens mvsec`` events and real MVSEC events are rectified by the ``rectify`` callables
+(``{"left": f, "right": g}``, each ``Events -> Events``, e.g. :func:`eval.calibration.rectify_events` with
+the scene's maps bound).
 
 A sample: ``{"left": camera sample, "right": camera sample, "intrinsics_left", "intrinsics_right"
 (4,) float64 (fx, fy, cx, cy) of the crop, "baseline_m", "cx_offset_px" (cx_left - cx_right)}``, a

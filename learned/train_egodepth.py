@@ -77,8 +77,8 @@ Calibration (:func:`load_stereo_cameras`): a Kalibr camchain (``.yaml``, or a fo
 ``camchain*.yaml``, as the simulator's ``NAME_calib/``), read by :func:`eval.calibration.read_camchain`
 (imported lazily: ``learned`` runs the network, ``eval`` owns the file formats). Both cameras need
 their rectified ``projection_matrix``; the right one's ``P[0][3] = -f b`` gives the baseline.
-With ``rectify = true`` the events are rectified with the folder's maps (real MVSEC; the simulator's
-events are rectified already).
+With ``rectify = true`` the events are rectified with the folder's maps (real MVSEC, and the simulator's
+``--lens mvsec`` files; its default pinhole files' events are rectified already, their maps the identity).
 """
 
 from __future__ import annotations

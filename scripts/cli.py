@@ -298,7 +298,7 @@ def _egomotion_solver(args, source):
             # the depth as the raw camera's z, where the raw grid's GT (depth_image_raw) is
             solver = RectifiedSolver(solver, partial(rectify_events, map_x=mx, map_y=my), mx, my,
                                      raw_depth_ratio(calib, mx, my) if calib.rectification_matrix is not None
-                                     else None)
+                                     and calib.projection_matrix is not None else None)
             attrs["rectified_events"] = True
     except (CameraError, CalibrationError) as exc:
         raise CliError(_calib_error(path, exc)) from exc
@@ -768,7 +768,7 @@ def _add_simulate(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, metavar="K", help="random seed (default 0)")
     p.add_argument("--camera-scale", type=float, default=1.0, metavar="F",
                    help="scale of the cameras' resolution and intrinsics (default 1: the DAVIS 346's 346 x 260)")
-    p.add_argument("--lens", choices=("pinhole", "mvsec"), default="pinhole",
+    p.add_argument("--lens", choices=("pinhole", "mvsec"), default="pinhole",  # eval.simulator.lens.LENSES
                    help="pinhole (default): rectified cameras, no distortion; mvsec: MVSEC's fisheye lenses on both "
                         "cameras, the events, frames, GT flow and depth_image_raw on the raw grid, the lenses' "
                         "calibration and rectification maps in NAME_calib/ (solve with --rectify)")

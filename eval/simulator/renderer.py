@@ -201,7 +201,8 @@ def _render_kernel(forms, bbox, active, planes, tex_id, flash_amp, tex_data, tex
 def _shade(k, s, dn, ddx, ddy, ua, vb, f, planes, tex_id, flash_amp, tex_data, tex_off, tex_h, tex_w, tex_nl,
            flash_value, global_amp, gl):
     """(log intensity, flashing amplitude) of a hit of plane ``k`` at ray parameter ``s`` (``dn``: n . d),
-    texture coordinates ``(ua, vb)``, the ray's normalised direction ``(ddx, ddy, 1)``."""
+    texture coordinates ``(ua, vb)``, the ray's normalised direction ``(ddx, ddy, 1)``; ``f``: the focal
+    length (pixels) that sets the pixel's footprint on the surface, so its texture filter level."""
     d2 = ddx * ddx + ddy * ddy + 1.0
     cos_t = abs(dn) / np.sqrt(d2)
     if cos_t < 1.0 / 16.0:
@@ -235,9 +236,10 @@ def _shade(k, s, dn, ddx, ddy, ua, vb, f, planes, tex_id, flash_amp, tex_data, t
 def _render_points_kernel(forms, bbox, active, planes, tex_id, flash_amp, tex_data, tex_off, tex_h, tex_w,
                           tex_nl, f, cx, cy, near, background, flash_value, global_amp, height, width, out_L,
                           out_Z, out_A, hood_row, hood_log, s_pid, s_u, s_v, s_n, qx, qy, row_y0, row_y1,
-                          rows_sorted):
+                          rows_sorted, spread):
     """:func:`_render_kernel` for output pixel ``(r, col)`` at the camera's pixel position
-    ``(qx[r, col], qy[r, col])`` (a distorted lens: the rectified position of each raw pixel). A plane is
+    ``(qx[r, col], qy[r, col])`` (a distorted lens: the rectified position of each raw pixel), whose footprint
+    spans ``spread[r, col]`` camera pixels across (the texture's filter level follows it). A plane is
     tried on row ``r`` only if the row's ``qy`` range ``[row_y0[r], row_y1[r]]`` meets its bounding box,
     and on the columns whose ``qx`` lies in it (a binary search where ``rows_sorted[r]``, ``qx`` increasing
     along the row; else the whole row)."""
@@ -255,6 +257,7 @@ def _render_points_kernel(forms, bbox, active, planes, tex_id, flash_amp, tex_da
         cs = s_n[r]
         xr = qx[r]
         yr = qy[r]
+        sp = spread[r]
         for col in range(width):
             zb[col] = np.inf
             pid[col] = -1
@@ -298,9 +301,11 @@ def _render_points_kernel(forms, bbox, active, planes, tex_id, flash_amp, tex_da
                 out_A[r, col] = global_amp
                 out_Z[r, col] = np.nan
                 continue
+            # the footprint's focal length: a pixel ``sp`` camera pixels across sees ``sp`` times more surface
             out_L[r, col], out_A[r, col] = _shade(k, zb[col], cs[col], (xr[col] - cx) / f, (yr[col] - cy) / f,
-                                                  ua[col], vb[col], f, planes, tex_id, flash_amp, tex_data,
-                                                  tex_off, tex_h, tex_w, tex_nl, flash_value, global_amp, gl)
+                                                  ua[col], vb[col], f / sp[col], planes, tex_id, flash_amp,
+                                                  tex_data, tex_off, tex_h, tex_w, tex_nl, flash_value, global_amp,
+                                                  gl)
 
 
 _SCRATCH: dict = {}  # per-size scratch buffers of the kernel (render is not thread-safe)
@@ -309,7 +314,9 @@ _SCRATCH: dict = {}  # per-size scratch buffers of the kernel (render is not thr
 class PixelPoints:
     """Where each output pixel looks: ``(qx, qy)`` (H, W), the camera's pixel position of each output pixel
     (a distorted lens: the rectified position of each raw pixel, ``eval.calibration.rectification_maps``),
-    with what :func:`render` precomputes for culling."""
+    with what :func:`render` precomputes: the culling ranges, and ``spread`` (H, W), how many camera pixels
+    an output pixel spans across, ``sqrt |det d(qx, qy) / d(x, y)|`` (1 on the camera's own grid), for the
+    texture's filter level."""
 
     def __init__(self, qx, qy) -> None:
         qx = np.ascontiguousarray(qx, dtype=np.float64)
@@ -324,6 +331,12 @@ class PixelPoints:
         self.rows_sorted = np.all(np.diff(qx, axis=1) > 0, axis=1) if qx.shape[1] > 1 else np.ones(qx.shape[0], bool)
         self.bounds = (float(np.floor(qx.min())), float(np.ceil(qx.max())), float(np.floor(qy.min())),
                        float(np.ceil(qy.max())))
+        if min(qx.shape) >= 2:
+            det = np.gradient(qx, axis=1) * np.gradient(qy, axis=0) - np.gradient(qx, axis=0) * np.gradient(qy, axis=1)
+            spread = np.sqrt(np.abs(det))
+            self.spread = np.where(np.isfinite(spread) & (spread > 1e-6), spread, 1.0)
+        else:  # a row or a column of points: no footprint to measure
+            self.spread = np.ones(qx.shape)
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -376,5 +389,6 @@ def render(scene: Scene, camera: PinholeCamera, T_world_cam: np.ndarray, t_s: fl
     if points is None:
         _render_kernel(*args)
     else:
-        _render_points_kernel(*args, points.qx, points.qy, points.row_y0, points.row_y1, points.rows_sorted)
+        _render_points_kernel(*args, points.qx, points.qy, points.row_y0, points.row_y1, points.rows_sorted,
+                              points.spread)
     return out_L, out_Z

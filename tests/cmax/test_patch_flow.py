@@ -454,3 +454,18 @@ def test_sharpening_ratio_equals_the_half_resolution_image_of_warped_events():
     assert _sharpening(x, y, tau, u, v, h, w) == pytest.approx(want, rel=1e-10)
     with pytest.raises(ValueError, match="min_sharpening"):
         PatchFlowConfig(min_sharpening=-1.0)
+
+
+def test_patch_index_takes_points_beyond_the_grid_to_the_nearest_patch():
+    """Rectified events reach half a pixel past the border (and raw ones sit on it): each point's patch is
+    the one whose square holds it, clipped to the grid (a negative index once failed the 6-DoF start)."""
+    grid = PatchGrid((40, 50), 16)  # 3 x 4 patches, the last row and column partial
+    x = np.array([-0.5, 0.0, 15.99, 16.0, 49.0, 49.4, 70.0])
+    y = np.array([-0.4, 0.0, 0.0, 16.0, 39.0, 39.4, -3.0])
+    np.testing.assert_array_equal(grid.patch_index(x, y), [0, 0, 0, 5, 11, 11, 3])
+    # against a naive loop over the patches' squares for points inside the image
+    rng = np.random.default_rng(0)
+    px, py = rng.uniform(0, 49, 200), rng.uniform(0, 39, 200)
+    naive = [next(i * 4 + j for i in range(3) for j in range(4)
+                  if 16 * i <= b < 16 * (i + 1) and 16 * j <= a < 16 * (j + 1)) for a, b in zip(px, py, strict=True)]
+    np.testing.assert_array_equal(grid.patch_index(px, py), naive)

@@ -51,6 +51,15 @@ def test_points_render_the_rays_through_them():
     L3, Z3 = render(sc, cam, T, 0.21, points=PixelPoints(xx + 0.3, yy - 0.2))
     np.testing.assert_allclose(Z3, Z2, atol=1e-9)
     np.testing.assert_allclose(L3, L2, atol=1e-9)
+    # points twice as far apart as the pixels see what a camera of half the focal length sees, and filter
+    # the texture as coarsely (each point spans two camera pixels across)
+    half = PinholeCamera(cam.width, cam.height, cam.f / 2, cam.cx, cam.cy)
+    L4, Z4 = (a.copy() for a in render(sc, half, T, 0.21))
+    wide = PixelPoints(cam.cx + 2 * (xx - cam.cx), cam.cy + 2 * (yy - cam.cy))
+    np.testing.assert_allclose(wide.spread, 2.0)
+    L5, Z5 = render(sc, cam, T, 0.21, points=wide)
+    np.testing.assert_allclose(Z5, Z4, atol=1e-9)
+    np.testing.assert_allclose(L5, L4, atol=1e-9)
     # the MVSEC lens's points, wider than the image (its corners see beyond the rectified frame): each
     # depth against a naive ray cast through that point
     lens = make_lenses("mvsec", SimConfig(camera_scale=0.3).rig)["left"]
@@ -120,6 +129,42 @@ def test_raw_gt_flow_and_depth_through_the_raw_camera(fisheye):
     zr = r.depth[i][np.rint(qy[near]).astype(int), np.rint(qx[near]).astype(int)]
     close = np.abs(zr - X_rect[near, 2]) < 0.05 * X_rect[near, 2]
     assert close.sum() >= 0.8 * near.sum()
+
+
+def test_right_camera_sees_through_its_own_lens(fisheye):
+    """Left raw pixels' points (``depth_image_raw``), taken into the right raw image by the written camchain
+    (``T_cn_cnm1``, the right K and D): the right frame there shows what the left frame shows. With the left
+    lens's K and D in their place the match is much worse."""
+    from dataclasses import replace
+
+    from scipy.ndimage import map_coordinates
+
+    from eval.simulator.simulate import _calibration
+
+    r = fisheye
+    assert r.frame_ts[0] == r.gt_ts[0]
+    stereo = _calibration(r.rig, r.lenses)
+    left, right = stereo.left, stereo.right
+    Z = r.depth_raw[0].astype(np.float64)
+    ys, xs = np.nonzero(np.isfinite(Z))
+    fx, fy, cx, cy = left.intrinsics
+    xn, yn = undistort_equidistant((xs - cx) / fx, (ys - cy) / fy, left.distortion_coeffs)
+    X = np.stack([xn, yn, np.ones_like(xn)], axis=1) * Z[ys, xs][:, None]
+    T = right.T_cn_cnm1
+    Xr = X @ T[:3, :3].T + T[:3, 3]
+    h, w = Z.shape
+    img_l = r.frames["left"][0].astype(np.float64)
+    img_r = r.frames["right"][0].astype(np.float64)
+
+    def agreement(cal):
+        px, py = _raw_project(cal, Xr)
+        inside = (px >= 0) & (px <= w - 1) & (py >= 0) & (py <= h - 1)
+        seen = map_coordinates(img_r, [py[inside], px[inside]], order=1)
+        return np.corrcoef(seen, img_l[ys[inside], xs[inside]])[0, 1], inside.mean()
+
+    own, share = agreement(right)
+    wrong, _ = agreement(replace(right, intrinsics=left.intrinsics, distortion_coeffs=left.distortion_coeffs))
+    assert share > 0.8 and own > 0.9 and wrong < own - 0.1, (own, wrong, share)
 
 
 def test_raw_events_are_sharpened_by_the_raw_gt_flow(fisheye):
@@ -234,6 +279,22 @@ def test_solve_rectify_on_a_fisheye_recording(fisheye_files, tmp_path, capsys):
         res = read_result(pred, load_flow=False)
         assert not any(s.startswith("error") for s in res.status), res.status
         assert "ok" in res.status
+    # the stereo depth, moved to the raw grid (as the raw camera's z), scored against depth_image_raw
+    rc, _, err = _cli(capsys, "evaluate", "--data", paths["data"], "--gt", paths["gt"], "--pred",
+                      tmp_path / "stereo-egomotion.h5", "--dt", 4, "--out", tmp_path / "ev_stereo", "--no-progress",
+                      "--all-windows", "--figures", 0)
+    assert rc == 0, err
+    m = json.loads((tmp_path / "ev_stereo" / "metrics.json").read_text())
+    assert m["depth_details"]["gt_key"] == "depth_image_raw"
+    # against a constant depth (the GT's mean, cmax baseline) on the same windows: measured 0.61 against 1.41 m
+    rc, _, err = _cli(capsys, "baseline", "--like", tmp_path / "stereo-egomotion.h5", "--train-gt", paths["gt"],
+                      "--calib", paths["calib_dir"], "--out", tmp_path / "base.h5")
+    assert rc == 0, err
+    rc, _, err = _cli(capsys, "evaluate", "--data", paths["data"], "--gt", paths["gt"], "--pred", tmp_path / "base.h5",
+                      "--dt", 4, "--out", tmp_path / "ev_base", "--no-progress", "--all-windows", "--figures", 0)
+    assert rc == 0, err
+    base = json.loads((tmp_path / "ev_base" / "metrics.json").read_text())
+    assert m["depth"]["10"] < 0.6 * base["depth"]["10"], (m["depth"], base["depth"])
 
 
 def test_egodepth_network_trains_and_predicts_on_rectified_fisheye_events(fisheye_files, tmp_path, capsys):
@@ -275,3 +336,15 @@ def test_cli_simulate_lens(tmp_path, capsys):
     with pytest.raises(SystemExit) as stop:
         _cli(capsys, "simulate", "rotation", "--out", tmp_path / "b", "--lens", "wide")
     assert stop.value.code == 2 and "invalid choice: 'wide'" in capsys.readouterr().err
+
+
+def test_cli_lens_choices_are_the_simulators():
+    import argparse
+
+    from eval.simulator.lens import LENSES
+    from scripts.cli import _add_simulate
+
+    p = argparse.ArgumentParser()
+    _add_simulate(p)
+    (action,) = [a for a in p._actions if a.dest == "lens"]
+    assert set(action.choices) == set(LENSES)

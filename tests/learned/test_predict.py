@@ -176,3 +176,24 @@ def test_kept_checkpoint_beats_zero_flow_on_a_held_out_sequence(tmp_path):
                                section="all", figures=0)["sequence_metrics"]["aee"]
            for name, pred in (("net", net), ("zero", zero))}
     assert aee["net"] < 0.5 * aee["zero"]
+
+
+def test_cli_predict_frame_step(setup, tmp_path, capsys):
+    """``cmax predict --frame-step S``: the windows of frames 0, S, 2S, ..., each the same as in the full run."""
+    from scripts.cli import main
+
+    paths, ckpt = setup
+    runs = {}
+    for step in (1, 2):
+        out = tmp_path / f"s{step}.h5"
+        assert main(["predict", "--checkpoint", str(ckpt), "--data", str(paths["data"]), "--dt", "1", "--out", str(out),
+                     "--frame-step", str(step), "--no-progress"]) == 0
+        runs[step] = read_result(out)
+    every, half = runs[1], runs[2]
+    assert len(half) == (len(every) + 1) // 2
+    np.testing.assert_array_equal(half.t0_s, every.t0_s[::2])
+    np.testing.assert_array_equal(half.flow_px_per_s, every.flow_px_per_s[::2])
+    capsys.readouterr()
+    assert main(["predict", "--checkpoint", str(ckpt), "--data", str(paths["data"]), "--dt", "1", "--out",
+                 str(tmp_path / "bad.h5"), "--frame-step", "0", "--no-progress"]) == 2
+    assert "--frame-step must be >= 1, got 0" in capsys.readouterr().err
