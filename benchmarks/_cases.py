@@ -15,7 +15,7 @@ from pathlib import Path
 from eval.simulator import simulate
 from scripts.cli import main as cli
 
-__all__ = ["add_variant_options", "sequence", "solve_and_evaluate", "variant"]
+__all__ = ["add_variant_options", "sequence", "sequence_name", "solve_and_evaluate", "variant"]
 
 
 def add_variant_options(p: argparse.ArgumentParser) -> None:
@@ -28,6 +28,9 @@ def add_variant_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", dest="settings",
                    help="cmax solve's --set (repeatable)")
     p.add_argument("--tag", default="", help="added to the result files' names (to keep variants apart)")
+    p.add_argument("--lens", choices=("pinhole", "mvsec"), default="pinhole",
+                   help="the simulated cameras' lenses (cmax simulate --lens; default pinhole); mvsec: MVSEC's "
+                        "fisheye, the sequences named sim_SCENE_sK_mvsec, solved with --rectify")
 
 
 def variant(args) -> tuple[list, str]:
@@ -39,6 +42,8 @@ def variant(args) -> tuple[list, str]:
     if args.tag and not re.fullmatch(r"[A-Za-z0-9_.-]+", args.tag):
         raise SystemExit(f"--tag must be letters, digits, '_', '.' or '-', got {args.tag!r}")
     solve_args = ["--min-window-events", args.min_window_events]
+    if getattr(args, "lens", "pinhole") != "pinhole":
+        solve_args.append("--rectify")
     smooth = getattr(args, "smooth_velocity", None)
     if smooth is not None:
         solve_args += ["--smooth-velocity", smooth]
@@ -49,12 +54,18 @@ def variant(args) -> tuple[list, str]:
     return solve_args, suffix
 
 
-def sequence(out: Path, scene: str, seed: int, duration_s: float) -> tuple[str, str, str]:
-    """(data, GT, calibration folder) of ``sim_{scene}_s{seed}`` in ``out`` (``cmax simulate``'s names,
-    both cameras, full DAVIS 346 resolution), simulated first when ``out`` does not hold it yet."""
-    name = f"sim_{scene}_s{seed}"
+def sequence_name(scene: str, seed: int, lens: str = "pinhole") -> str:
+    """``sim_{scene}_s{seed}`` (``cmax simulate``'s default name), ``_{lens}`` added for a lens other than the
+    pinhole."""
+    return f"sim_{scene}_s{seed}" + ("" if lens == "pinhole" else f"_{lens}")
+
+
+def sequence(out: Path, scene: str, seed: int, duration_s: float, lens: str = "pinhole") -> tuple[str, str, str]:
+    """(data, GT, calibration folder) of :func:`sequence_name` in ``out`` (both cameras, full DAVIS 346
+    resolution, ``lens``), simulated first when ``out`` does not hold it yet."""
+    name = sequence_name(scene, seed, lens)
     if not (out / f"{name}_data.hdf5").exists():
-        simulate(scene, out, duration_s=duration_s, seed=seed, progress=False)
+        simulate(scene, out, name=name, duration_s=duration_s, seed=seed, progress=False, lens=lens)
     return tuple(str(out / f"{name}_{k}") for k in ("data.hdf5", "gt.hdf5", "calib"))
 
 

@@ -5,6 +5,7 @@ Usage::
     python benchmarks/egomotion_accuracy.py [--method egomotion] [--seeds 1 2] [--out DIR] [--duration 2]
         [--cases indoor_flying:4 indoor_flying:1 outdoor_driving:4 outdoor_driving:1]
         [--set FIELD=VALUE ...] [--min-window-events N] [--smooth-velocity SIGMA_S] [--tag TAG]
+        [--lens pinhole|mvsec]
 
 For each seed and case ``SCENE:DT`` it simulates ``SCENE`` (``cmax simulate``, both cameras, full DAVIS 346
 resolution, ``--duration`` s; reused when ``DIR`` already holds it, under the names that
@@ -20,7 +21,8 @@ Why it exists: the monocular 6-DoF solve moves by several degrees on single case
 start (``benchmarks/README.md``), so a change is only worth keeping when it helps on held-out seeds too.
 Compare a variant with the default on the same seeds (``--set`` for any solver setting, ``--tag`` to keep
 the files apart; ``--min-window-events N`` names them ``..._mweN``), then check it on other seeds
-(``--seeds 3 4``).
+(``--seeds 3 4``). ``--lens mvsec`` runs the same cases on fisheye recordings (``cmax simulate --lens mvsec``,
+files ``sim_SCENE_sK_mvsec_*``), solved with ``--rectify``.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ import argparse
 from pathlib import Path
 
 import numpy as np
-from _cases import add_variant_options, sequence, solve_and_evaluate, variant
+from _cases import add_variant_options, sequence, sequence_name, solve_and_evaluate, variant
 
 from cmax.mvsec import MvsecData
 from cmax.result_file import read_result
@@ -84,8 +86,8 @@ def main(argv=None) -> int:
     table = []  # (seed, ARPE, ARRE, AEE)
     for seed in args.seeds:
         for scene, dt in cases:
-            data, gt, calib = sequence(out, scene, seed, args.duration)
-            pred = out / f"sim_{scene}_s{seed}_dt{dt}_{args.method}{tag}.h5"
+            data, gt, calib = sequence(out, scene, seed, args.duration, args.lens)
+            pred = out / f"{sequence_name(scene, seed, args.lens)}_dt{dt}_{args.method}{tag}.h5"
             m, seconds = solve_and_evaluate(data, gt, pred, dt, [*solve_args, "--calib", calib], allow_unscored=True)
             status = read_result(pred, load_flow=False).status
             windows = len(MvsecData(data, "left").frame_windows(dt, FRAME_STEP))

@@ -7,7 +7,7 @@ Usage::
                                       [--min-window-events N] [--smooth-velocity SIGMA_S]
                                       [--methods matching scale] [--stereo-depth-sampling pixel|reference]
                                       [--smooth-refine]
-                                      [--set FIELD=VALUE ...] [--tag TAG]
+                                      [--set FIELD=VALUE ...] [--tag TAG] [--lens pinhole|mvsec]
 
 For each case ``SCENE:DT`` it simulates ``SCENE`` (``cmax simulate``, both cameras, full DAVIS 346
 resolution; reused when ``DIR`` already holds it), solves its windows of ``DT`` frames
@@ -25,7 +25,8 @@ own events, as always); their files are named ``..._mweN.h5``. ``--methods``: on
 ``cmax solve``'s, for the matching method (default: its default; ``reference`` adds ``_dsref`` to the
 matching files' names); ``--smooth-refine`` (with ``--smooth-velocity``): ``cmax solve``'s, for the
 matching method, the files named ``..._svS_sr...``;
-``--tag``: added to the files' names, to keep a variant's files apart from the default's.
+``--tag``: added to the files' names, to keep a variant's files apart from the default's. ``--lens mvsec``:
+fisheye recordings (``cmax simulate --lens mvsec``, files ``sim_SCENE_sK_mvsec_*``), solved with ``--rectify``.
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ import argparse
 from pathlib import Path
 
 import numpy as np
-from _cases import add_variant_options, sequence, solve_and_evaluate, variant
+from _cases import add_variant_options, sequence, sequence_name, solve_and_evaluate, variant
 
 from cmax.mvsec import MvsecData
 from cmax.result_file import read_result
@@ -112,8 +113,8 @@ def main(argv=None) -> int:
     for case in args.cases:
         scene, dt = case.split(":")
         dt = int(dt)
-        name = f"sim_{scene}_s{args.seed}"
-        data, gt, calib = sequence(out, scene, args.seed, args.duration)
+        name = sequence_name(scene, args.seed, args.lens)
+        data, gt, calib = sequence(out, scene, args.seed, args.duration, args.lens)
         errors, arpes, arres, secs, frames = [], [], [], [], []
         for method in methods:
             pred = out / f"{name}_dt{dt}_{method}{name_tag(method)}.h5"

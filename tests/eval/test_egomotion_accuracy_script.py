@@ -70,3 +70,19 @@ def test_rotation_has_no_arpe(folder, capsys):
 def test_bad_options(tmp_path, argv, message):
     with pytest.raises(SystemExit, match=message):
         main(["--out", str(tmp_path), *argv])
+
+
+def test_fisheye_cases_are_solved_rectified(tmp_path, capsys):
+    """``--lens mvsec``: the case's fisheye sequence under its own name (made here, small, and reused), solved
+    with --rectify, its result beside the pinhole's names."""
+    from eval.simulator import simulate
+
+    simulate("outdoor_driving", tmp_path, name="sim_outdoor_driving_s1_mvsec", duration_s=0.5, seed=1,
+             progress=False, camera_scale=0.25, lens="mvsec")
+    assert main(["--out", str(tmp_path), "--seeds", "1", "--cases", "outdoor_driving:4", "--method", "rotation",
+                 "--lens", "mvsec"]) == 0
+    (row,) = _rows(capsys.readouterr().out, "| 1 |")
+    assert row[2] != "0 / 4" and row[4] != "nan"
+    res = read_result(tmp_path / "sim_outdoor_driving_s1_mvsec_dt4_rotation.h5", load_flow=False)
+    assert res.attrs["rectified_events"]
+    assert not (tmp_path / "sim_outdoor_driving_s1_data.hdf5").exists()
