@@ -89,6 +89,8 @@ def test_calibration_folder(tmp_path, capsys):
     facts = json.loads(out)
     assert facts["kind"] == "calibration" and facts["cameras"]["right"]["baseline_m"] == pytest.approx(0.1, rel=0.01)
     assert facts["rectification_maps"] == ["left_x", "left_y", "right_x", "right_y"]
+    # the simulator's pinhole: its (equidistant-fitted) rectification is the identity to < 0.01 px
+    assert facts["cameras"]["left"]["rectification_shift_px"]["max"] < 0.01
     rc, out, err = cli(capsys, sim["camchain"])
     assert rc == 0, err
     left, right = facts["cameras"]["left"], facts["cameras"]["right"]
