@@ -7,7 +7,9 @@ is the simulator's pinhole (``P = [f 0 cx -f b*; 0 f cy 0; 0 0 1 0]``, scaled wi
 
 * raw pixel ``p`` sees the ray of the rectified camera through ``q = raw_to_rectified(p)`` (undistort,
   rotate by ``R``, project by ``P``): the scene is rendered at the points ``q``
-  (:class:`~.renderer.PixelPoints`), so events and frames are on the raw grid, like a real camera's;
+  (:class:`~.renderer.PixelPoints`), so events and frames are on the raw grid, like a real camera's; the
+  texture is filtered at each raw pixel's footprint (``PixelPoints.spread``: 0.88-3.7 rectified pixels
+  across on MVSEC's lenses);
 * GT flow on the raw grid (MVSEC's ``flow_dist``): the 3-D point seen at ``p`` at time 0, moved into the
   camera at time 1, projected to ``q1`` by the rectified pinhole, and ``rectified_to_raw(q1) - p``;
 * ``depth_image_raw``: depth at raw pixel ``p``, as the z of the raw (unrectified) camera frame:
