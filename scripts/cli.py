@@ -261,6 +261,8 @@ def _egomotion_solver(args, source):
         # the rectification maps, read once (both cameras' for the stereo solver)
         maps = (calibration_maps(path, need_right=args.method == "stereo-egomotion" or camera_name == "right",
                                  sensor_size=tuple(source.sensor_size)) if args.rectify else None)
+        if not args.rectify:
+            _note_distortion(calib)
         config = EgomotionConfig() if args.rigid_init is None else EgomotionConfig(rigid_init=args.rigid_init)
         config = _with_settings(config, args.settings)
         attrs = {"solver": config.to_attrs(), "calibration_file": str(path.resolve())}
@@ -305,6 +307,24 @@ def _egomotion_solver(args, source):
     if args.flicker_filter:  # on the raw events: flicker is a property of raw pixels
         solver = FlickerFiltered(solver, args.flicker_hz)
     return solver, attrs
+
+
+def _note_distortion(calib, threshold_px: float = 1.0) -> None:
+    """A note when the calibration's rectification moves raw pixels by more than ``threshold_px`` (median):
+    the solver would model distorted pixels as rectified ones, and ``--rectify`` is what such a camera needs
+    (on the simulator's fisheye the monocular ARPE went from 57 to 89 deg without it)."""
+    from eval.calibration import rectification_maps
+
+    if calib.rectification_matrix is None or calib.projection_matrix is None:
+        return
+    mx, my = rectification_maps(calib)
+    yy, xx = np.mgrid[0:mx.shape[0], 0:mx.shape[1]]
+    shift = np.hypot(mx - xx, my - yy)
+    shift = shift[np.isfinite(shift)]
+    if shift.size and float(np.median(shift)) > threshold_px:
+        print(f"cmax: note: the calibration's rectification moves a raw pixel by {np.median(shift):.1f} px "
+              f"(median), up to {shift.max():.0f} px: a lens with distortion, whose events the solver takes as "
+              "rectified ones; pass --rectify (with the calibration folder's maps)", file=sys.stderr)
 
 
 def _pinhole(calib, key: str):

@@ -260,6 +260,8 @@ def test_solve_rectify_on_a_fisheye_recording(fisheye_files, tmp_path, capsys):
         rc, _, err = _cli(capsys, "solve", paths["data"], "--out", pred, "--method", "rotation", "--calib",
                           paths["calib_dir"], "--dt", 4, "--frame-step", 2, "--no-progress", *extra)
         assert rc == 0, err
+        # a note where the solver would take distorted pixels for rectified ones
+        assert ("a lens with distortion" in err and "pass --rectify" in err) == (tag == "raw"), err
         rc, _, err = _cli(capsys, "evaluate", "--data", paths["data"], "--gt", paths["gt"], "--pred", pred, "--dt", 4,
                           "--out", tmp_path / f"ev_{tag}", "--no-progress", "--all-windows", "--figures", 0)
         assert rc == 0, err
