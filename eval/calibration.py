@@ -40,6 +40,7 @@ __all__ = [
     "StereoCalibration",
     "calibration_maps",
     "distort_equidistant",
+    "distortion_note",
     "find_camchain",
     "parse_simple_yaml",
     "raw_to_rectified",
@@ -47,6 +48,7 @@ __all__ = [
     "read_camera",
     "read_rectification_maps",
     "rectification_maps",
+    "rectification_shift_px",
     "raw_depth_ratio",
     "rectified_to_raw",
     "rectify_events",
@@ -304,6 +306,30 @@ def rectification_maps(cal: CameraCalibration) -> tuple[np.ndarray, np.ndarray]:
     h, w = cal.sensor_size
     ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
     return raw_to_rectified(cal, xs, ys)
+
+
+def rectification_shift_px(cal: CameraCalibration) -> tuple[float, float] | None:
+    """How far the rectification moves a raw pixel: (median, max) of ``|q - p|`` over the sensor's pixels, or
+    None for a calibration without ``rectification_matrix`` and ``projection_matrix``. Below 0.01 px for the
+    simulator's pinhole; about 9 px median and over 100 px at the corners on MVSEC's fisheye."""
+    if cal.rectification_matrix is None or cal.projection_matrix is None:
+        return None
+    mx, my = rectification_maps(cal)
+    yy, xx = np.mgrid[0:mx.shape[0], 0:mx.shape[1]]
+    shift = np.hypot(mx - xx, my - yy)
+    shift = shift[np.isfinite(shift)]
+    return (float(np.median(shift)), float(shift.max())) if shift.size else None
+
+
+def distortion_note(cal: CameraCalibration, threshold_px: float = 1.0) -> str | None:
+    """A sentence for a calibration whose rectification moves a raw pixel by more than ``threshold_px``
+    (median; :func:`rectification_shift_px`): a lens with distortion, whose raw events a rectified model
+    must not take as they are. None otherwise."""
+    shift = rectification_shift_px(cal)
+    if shift is None or not shift[0] > threshold_px:
+        return None
+    return (f"the calibration's rectification moves a raw pixel by {shift[0]:.1f} px (median), up to "
+            f"{shift[1]:.0f} px: a lens with distortion, whose raw events the rectified camera model does not fit")
 
 
 def raw_depth_ratio(cal: CameraCalibration, map_x=None, map_y=None) -> np.ndarray:

@@ -282,6 +282,20 @@ def load_stereo_cameras(calib: str | os.PathLike) -> tuple[PinholeCamera, Pinhol
     return left, right, path
 
 
+def _warn_distortion(camchain: Path) -> None:
+    """A :class:`eval.calibration.CalibrationWarning` when training without ``rectify`` on a calibration of a
+    lens with distortion (``eval.calibration.distortion_note``): the losses' rectified cameras would be fed
+    raw pixels."""
+    import warnings
+
+    from eval.calibration import CalibrationWarning, distortion_note, read_camera
+
+    note = distortion_note(read_camera(camchain, "cam0"))
+    if note:
+        warnings.warn(f"{camchain}: {note}; set rectify = true (the folder's maps rectify the events)",
+                      CalibrationWarning, stacklevel=3)
+
+
 def _rectifiers(camchain: Path) -> dict:
     from eval.calibration import calibration_maps, rectify_events
 
@@ -334,6 +348,8 @@ def train_egodepth(config: EgoDepthConfig, data_files: str | os.PathLike | Seque
     ckpt = check_resume(run_dir, resume, arch, config, CHECKPOINT_FORMAT, data_files)
     left_cam, right_cam, camchain = load_stereo_cameras(config.calib)
     rectify = _rectifiers(camchain) if config.rectify else None
+    if not config.rectify:
+        _warn_distortion(camchain)
     device = torch.device(config.device)
     try:
         dataset = StereoEventWindowDataset(data_files, left_cam, right_cam, num_events=config.num_events,

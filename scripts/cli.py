@@ -309,22 +309,15 @@ def _egomotion_solver(args, source):
     return solver, attrs
 
 
-def _note_distortion(calib, threshold_px: float = 1.0) -> None:
-    """A note when the calibration's rectification moves raw pixels by more than ``threshold_px`` (median):
-    the solver would model distorted pixels as rectified ones, and ``--rectify`` is what such a camera needs
-    (on the simulator's fisheye the monocular ARPE went from 57 to 89 deg without it)."""
-    from eval.calibration import rectification_maps
+def _note_distortion(calib) -> None:
+    """A note when the calibration is of a lens with distortion (``eval.calibration.distortion_note``): the
+    solver would model raw pixels as rectified ones, and ``--rectify`` is what such a camera needs (on the
+    simulator's fisheye the monocular ARPE went from 57 to 89 deg without it)."""
+    from eval.calibration import distortion_note
 
-    if calib.rectification_matrix is None or calib.projection_matrix is None:
-        return
-    mx, my = rectification_maps(calib)
-    yy, xx = np.mgrid[0:mx.shape[0], 0:mx.shape[1]]
-    shift = np.hypot(mx - xx, my - yy)
-    shift = shift[np.isfinite(shift)]
-    if shift.size and float(np.median(shift)) > threshold_px:
-        print(f"cmax: note: the calibration's rectification moves a raw pixel by {np.median(shift):.1f} px "
-              f"(median), up to {shift.max():.0f} px: a lens with distortion, whose events the solver takes as "
-              "rectified ones; pass --rectify (with the calibration folder's maps)", file=sys.stderr)
+    note = distortion_note(calib)
+    if note:
+        print(f"cmax: note: {note}; pass --rectify (with the calibration folder's maps)", file=sys.stderr)
 
 
 def _pinhole(calib, key: str):

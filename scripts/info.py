@@ -135,7 +135,7 @@ def _checkpoint(path: Path) -> dict:
 
 
 def _calibration(path: Path) -> dict:
-    from eval.calibration import find_camchain, read_camchain, rectification_maps
+    from eval.calibration import find_camchain, read_camchain, rectification_shift_px
 
     camchain = find_camchain(path)
     stereo = read_camchain(camchain)
@@ -148,15 +148,9 @@ def _calibration(path: Path) -> dict:
         if name == "right" and cam.projection_matrix is not None:
             p = np.asarray(cam.projection_matrix, dtype=np.float64)
             entry["baseline_m"] = float(-p[0, 3] / p[0, 0]) if p[0, 0] else None
-        if cam.projection_matrix is not None and cam.rectification_matrix is not None:
-            # how far the camchain's rectification moves a raw pixel: does a solve need --rectify?
-            mx, my = rectification_maps(cam)
-            h, w = mx.shape
-            yy, xx = np.mgrid[0:h, 0:w]
-            shift = np.hypot(mx - xx, my - yy)
-            shift = shift[np.isfinite(shift)]
-            if shift.size:
-                entry["rectification_shift_px"] = {"median": float(np.median(shift)), "max": float(shift.max())}
+        shift = rectification_shift_px(cam)  # how far it moves a raw pixel: does a solve need --rectify?
+        if shift is not None:
+            entry["rectification_shift_px"] = {"median": shift[0], "max": shift[1]}
         cams[name] = entry
     folder = camchain.parent
     maps = [name for name in ("left_x", "left_y", "right_x", "right_y") if any(folder.glob(f"*{name}_map.txt"))]

@@ -320,6 +320,15 @@ def test_egodepth_network_trains_and_predicts_on_rectified_fisheye_events(fishey
     assert res.attrs["rectified_events"] and "ok" in res.status
     k = res.status.index("ok")
     assert res.extras["depth_m"][k].shape == (130, 173) and np.isfinite(res.extras["depth_m"][k]).mean() > 0.5
+    # without rectify = true the raw events would go to the rectified cameras' losses: a warning says so
+    from eval.calibration import CalibrationWarning
+
+    raw_cfg = tmp_path / "raw.toml"
+    raw_cfg.write_text(cfg.read_text().replace("rectify = true\n", ""))
+    with pytest.warns(CalibrationWarning, match="a lens with distortion.*set rectify = true"):
+        rc, _, err = _cli(capsys, "train", "--model", "egodepth", "--data", paths["data"], "--out", tmp_path / "raw",
+                          "--config", raw_cfg, "--calib", paths["calib_dir"], "--no-progress", "--threads", 1)
+    assert rc == 0, err
     rc, stdout, err = _cli(capsys, "info", paths["calib_dir"], "--json")
     assert rc == 0, err
     shift = json.loads(stdout)["cameras"]["left"]["rectification_shift_px"]
