@@ -49,17 +49,18 @@ __all__ = ["main", "mean_gt_depth"]
 def mean_gt_depth(data: str, gt: str, dt: int, step: int, windows, cap_m: float = 10.0) -> float:
     """Mean over the windows ``windows`` (indices into the ``dt`` / ``step`` frame windows) of the mean GT
     depth at the event pixels with GT in (0, cap_m) (the depth frame nearest each window's start, as
-    ``cmax evaluate``)."""
+    ``cmax evaluate``; ``depth_image_raw`` where the file has it, the grid of the events, as there)."""
     src = MvsecData(data, "left")
     g = MvsecGT(gt)
-    dts = g.depth_ts
+    raw = g.has("depth_image_raw")
+    dts = g.depth_raw_ts if raw else g.depth_ts
     values = []
     frames = src.frame_windows(dt, step)
     for k in windows:
         t0, _, e0, e1 = frames[k]
         ev = src.events(e0, e1)
         mask = event_count_image(ev.x, ev.y, src.sensor_size) > 0
-        depth = g.depth(int(np.argmin(np.abs(dts - t0))))
+        depth = g.depth(int(np.argmin(np.abs(dts - t0))), raw=raw)
         with np.errstate(invalid="ignore"):
             keep = mask & np.isfinite(depth) & (depth > 0) & (depth < cap_m)
         values.append(depth[keep].mean())

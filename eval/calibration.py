@@ -321,15 +321,17 @@ def rectification_shift_px(cal: CameraCalibration) -> tuple[float, float] | None
     return (float(np.median(shift)), float(shift.max())) if shift.size else None
 
 
-def distortion_note(cal: CameraCalibration, threshold_px: float = 1.0) -> str | None:
-    """A sentence for a calibration whose rectification moves a raw pixel by more than ``threshold_px``
-    (median; :func:`rectification_shift_px`): a lens with distortion, whose raw events a rectified model
-    must not take as they are. None otherwise."""
+def distortion_note(cal: CameraCalibration, median_px: float = 1.0, max_px: float = 2.0) -> str | None:
+    """A sentence for a calibration whose rectification moves a raw pixel by more than ``median_px`` (median)
+    or ``max_px`` (anywhere; :func:`rectification_shift_px`): a lens with distortion or a rectifying rotation,
+    whose raw events a rectified model must not take as they are. None otherwise (the simulator's pinhole
+    moves none by 0.01 px)."""
     shift = rectification_shift_px(cal)
-    if shift is None or not shift[0] > threshold_px:
+    if shift is None or not (shift[0] > median_px or shift[1] > max_px):
         return None
     return (f"the calibration's rectification moves a raw pixel by {shift[0]:.1f} px (median), up to "
-            f"{shift[1]:.0f} px: a lens with distortion, whose raw events the rectified camera model does not fit")
+            f"{shift[1]:.0f} px: a lens with distortion or a rectifying rotation, whose raw events the "
+            "rectified camera model does not fit")
 
 
 def raw_depth_ratio(cal: CameraCalibration, map_x=None, map_y=None) -> np.ndarray:
@@ -362,7 +364,8 @@ def stereo_extrinsics_from_rectification(left: CameraCalibration, right: CameraC
 
 
 class CalibrationWarning(UserWarning):
-    """A calibration that reads but whose values disagree with each other."""
+    """A calibration that reads but whose values disagree with each other, or that is used in a way its
+    values advise against (raw events of a distorted lens taken as rectified ones)."""
 
 
 def extrinsics_mismatch(stereo: StereoCalibration, *, rel_tol: float = 0.05,

@@ -304,6 +304,8 @@ def run_simulation(scene: str, duration_s: float = 4.0, seed: int = 0,
         render(sc, cam, T, 0.0, out_L=L_new[side], out_Z=Z_buf, out_A=A_new[side], points=pts[side])
         if side == "left":
             depth_prev = Z_buf.copy()
+        elif lenses is not None:  # the right lens's raw motion differs from the left's: both bound the steps
+            depth_prev_right = Z_buf.copy()
         L_prev[side] = L_new[side].copy()
         A_prev[side] = A_new[side].copy()
         base_prev[side] = L_prev[side] - A_prev[side] * np.sin(omega * 0.0)
@@ -365,6 +367,10 @@ def run_simulation(scene: str, duration_s: float = 4.0, seed: int = 0,
                 continue
             need = _max_motion_px(cam, depth_prev, traj.pose(ta), traj.pose(tb), percentile=config.motion_percentile,
                                   lens=None if lenses is None else lenses["left"], gain=gain) / config.max_px_per_step
+            if lenses is not None:
+                need = max(need, _max_motion_px(cam, depth_prev_right, poses(ta)[1], poses(tb)[1],
+                                                percentile=config.motion_percentile, lens=lenses["right"],
+                                                gain=gain) / config.max_px_per_step)
             n = int(min(max(np.ceil(need), 1), config.max_steps_per_chunk))
             t_steps = ta + (tb - ta) * np.arange(1, n + 1) / n
             t_steps[-1] = tb
@@ -377,6 +383,8 @@ def run_simulation(scene: str, duration_s: float = 4.0, seed: int = 0,
                     render(sc, cam, T, ts, out_L=L_new[side], out_Z=Z_buf, out_A=A_new[side], points=pts[side])
                     if side == "left":
                         depth_prev[:] = Z_buf
+                    elif lenses is not None:
+                        depth_prev_right[:] = Z_buf
                     advance(side, t_prev, ts, buf[side])
                 t_prev = ts
             steps_total += n

@@ -329,6 +329,16 @@ def test_egodepth_network_trains_and_predicts_on_rectified_fisheye_events(fishey
         rc, _, err = _cli(capsys, "train", "--model", "egodepth", "--data", paths["data"], "--out", tmp_path / "raw",
                           "--config", raw_cfg, "--calib", paths["calib_dir"], "--no-progress", "--threads", 1)
     assert rc == 0, err
+    # ... and none on the pinhole's calibration
+    import warnings
+
+    pin = fisheye_files["pinhole"]
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        rc, _, err = _cli(capsys, "train", "--model", "egodepth", "--data", pin["data"], "--out", tmp_path / "pin",
+                          "--config", raw_cfg, "--calib", pin["calib_dir"], "--no-progress", "--threads", 1)
+    assert rc == 0, err
+    assert not [w for w in seen if issubclass(w.category, CalibrationWarning)]
     rc, stdout, err = _cli(capsys, "info", paths["calib_dir"], "--json")
     assert rc == 0, err
     shift = json.loads(stdout)["cameras"]["left"]["rectification_shift_px"]
@@ -359,3 +369,20 @@ def test_cli_lens_choices_are_the_simulators():
     _add_simulate(p)
     (action,) = [a for a in p._actions if a.dest == "lens"]
     assert set(action.choices) == set(LENSES)
+
+
+def test_distortion_note_fires_for_the_fisheye_at_any_scale_and_never_for_the_pinhole():
+    from eval.calibration import distortion_note, rectification_shift_px
+    from eval.simulator.simulate import _calibration
+
+    for scale in (0.1, 0.25, 1.0):
+        rig = SimConfig(camera_scale=scale).rig
+        lenses = make_lenses("mvsec", rig)
+        for side in ("left", "right"):
+            note = distortion_note(lenses[side].calibration)
+            assert note and "a lens with distortion or a rectifying rotation" in note
+        pinhole = _calibration(rig)
+        assert distortion_note(pinhole.left) is None and distortion_note(pinhole.right) is None
+        assert rectification_shift_px(pinhole.left)[1] < 0.01
+    # at a tenth of the resolution the median shift is under 1 px: the largest one gives the note
+    assert rectification_shift_px(make_lenses("mvsec", SimConfig(camera_scale=0.1).rig)["right"].calibration)[0] < 1

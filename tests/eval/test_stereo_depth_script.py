@@ -40,3 +40,36 @@ def test_methods_set_and_tag(tmp_path, capsys):
     assert not (tmp_path / "sim_outdoor_driving_s1_dt4_scale_it.h5").exists()
     with pytest.raises(SystemExit, match="--tag must be"):
         main(["--out", str(tmp_path), "--tag", "a b"])
+
+
+def test_fisheye_case_is_rectified_and_its_mean_depth_raw(tmp_path, capsys):
+    """``--lens mvsec``: the fisheye sequence solved with --rectify; the GT mean beside the error is taken from
+    ``depth_image_raw``, the grid of the events (and of what cmax evaluate scores)."""
+    from cmax.mvsec import MvsecData
+    from eval.metrics import event_count_image
+    from eval.mvsec_gt import MvsecGT
+    from eval.simulator import simulate
+
+    sim = simulate("outdoor_driving", tmp_path, name="sim_outdoor_driving_s1_mvsec", duration_s=0.5, seed=1,
+                   progress=False, camera_scale=0.25, lens="mvsec")
+    assert main(["--out", str(tmp_path), "--seed", "1", "--cases", "outdoor_driving:4", "--methods", "matching",
+                 "--lens", "mvsec"]) == 0
+    (row,) = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| outdoor_driving dt = 4")]
+    res = read_result(tmp_path / "sim_outdoor_driving_s1_mvsec_dt4_matching.h5", load_flow=False)
+    assert res.attrs["rectified_events"]
+    # the mean of the row, recomputed by hand on the raw grid for the scored windows
+    from stereo_depth import mean_gt_depth
+
+    ok = [k for k, s in enumerate(res.status) if s in ("ok", "no_motion_depth")]
+    g, src = MvsecGT(sim["gt"]), MvsecData(sim["data"], "left")
+    frames = src.frame_windows(4, 4)
+    vals = []
+    for k in ok:
+        t0, _, e0, e1 = frames[k]
+        ev = src.events(e0, e1)
+        d = g.depth(int(abs(g.depth_raw_ts - t0).argmin()), raw=True)
+        keep = (event_count_image(ev.x, ev.y, src.sensor_size) > 0) & (d > 0) & (d < 10)
+        vals.append(d[keep].mean())
+    mean = mean_gt_depth(sim["data"], sim["gt"], 4, 4, ok)
+    assert mean == pytest.approx(sum(vals) / len(vals), rel=1e-6)
+    assert f"| {mean:.2f} m |" in row
