@@ -13,7 +13,7 @@ import signal
 import threading
 from contextlib import contextmanager
 
-__all__ = ["carries", "check", "note", "recording", "requested"]
+__all__ = ["carries", "check", "deferred", "note", "recording", "requested"]
 
 _REQUESTED = False
 
@@ -52,6 +52,34 @@ def _handler(signum, frame) -> None:
     raise KeyboardInterrupt
 
 
+def _can_set_handler() -> bool:
+    """Python lets this thread set a SIGINT handler, and Ctrl-C is not ignored (as for a shell's background job)."""
+    return threading.current_thread() is threading.main_thread() and \
+        signal.getsignal(signal.SIGINT) is not signal.SIG_IGN
+
+
+@contextmanager
+def deferred():
+    """Hold a Ctrl-C back while the block runs (a few renames that must all happen, or none): once the block
+    has finished it goes to the earlier SIGINT handler (:func:`recording`'s records it and raises
+    KeyboardInterrupt; Python's default raises it). Where no handler can be set the block runs as it is. (A
+    SIGKILL cannot be held back.)"""
+    if not _can_set_handler():
+        yield
+        return
+    held = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: held.append(frame))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous if previous is not None else signal.SIG_DFL)
+    if held:
+        if callable(previous):
+            previous(signal.SIGINT, held[0])
+        else:  # (SIG_DFL, or a handler not set from Python)
+            raise KeyboardInterrupt
+
+
 @contextmanager
 def recording():
     """Record every Ctrl-C while the block runs (the main thread's SIGINT handler, where Python lets one be
@@ -60,8 +88,7 @@ def recording():
     global _REQUESTED
     _REQUESTED = False
     installed, previous = False, None
-    if threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGINT) is not \
-            signal.SIG_IGN:
+    if _can_set_handler():
         previous = signal.signal(signal.SIGINT, _handler)
         installed = True
     try:

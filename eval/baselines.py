@@ -31,7 +31,7 @@ from .metrics import relative_pose
 from .mvsec_gt import MvsecGT, MvsecGTError
 
 __all__ = ["TrainingStatistics", "egodepth_baseline", "load_training_statistics", "save_training_statistics",
-           "training_statistics"]
+           "training_statistics", "training_statistics_json"]
 
 
 @dataclass(frozen=True)
@@ -76,15 +76,20 @@ def training_statistics(gt_paths: Sequence) -> TrainingStatistics:
     return TrainingStatistics(depth_sum / depth_n, vel_sum / vel_n, depth_n, vel_n)
 
 
-def save_training_statistics(stats: TrainingStatistics, path, train_gt: Sequence = ()) -> Path:
-    """Write ``stats`` as JSON (``mean_depth_m``, ``mean_velocity_m_per_s``, ``n_depth_pixels``,
-    ``n_pose_pairs`` and the names of the ``train_gt`` files), atomically; for
-    :func:`load_training_statistics` (``cmax baseline --train-stats``)."""
+def training_statistics_json(stats: TrainingStatistics, train_gt: Sequence = ()) -> str:
+    """``stats`` as the JSON text of :func:`save_training_statistics`."""
     doc = {"mean_depth_m": float(stats.mean_depth_m),
            "mean_velocity_m_per_s": [float(v) for v in stats.mean_velocity_m_per_s],
            "n_depth_pixels": int(stats.n_depth_pixels), "n_pose_pairs": int(stats.n_pose_pairs),
            "train_gt": [Path(p).name for p in train_gt]}
-    return write_text_atomic(path, json.dumps(doc, indent=2) + "\n")
+    return json.dumps(doc, indent=2) + "\n"
+
+
+def save_training_statistics(stats: TrainingStatistics, path, train_gt: Sequence = ()) -> Path:
+    """Write ``stats`` as JSON (``mean_depth_m``, ``mean_velocity_m_per_s``, ``n_depth_pixels``,
+    ``n_pose_pairs`` and the names of the ``train_gt`` files), atomically; for
+    :func:`load_training_statistics` (``cmax baseline --train-stats``)."""
+    return write_text_atomic(path, training_statistics_json(stats, train_gt))
 
 
 def load_training_statistics(path) -> TrainingStatistics:

@@ -928,8 +928,9 @@ def evaluate_flow(data_path, gt_path, pred_path, dt: int, protocol: str | FlowPr
             metrics["windows"] = records
             path = out_dir / "metrics.json"
             # the new metrics.json is written whole first (a full disk fails here, before anything is
-            # replaced), then the figures are moved in (renames), then it is moved in itself
-            with atomic_path(path) as tmp:
+            # replaced), then the figures are moved in (renames), then it is moved in itself; a Ctrl-C waits
+            # for the renames to finish (it would leave the earlier metrics.json beside new figures)
+            with interrupts.deferred(), atomic_path(path) as tmp:
                 tmp.write_text(_json_text(metrics), encoding="utf-8")
                 for rel in metrics["figures"]:
                     (out_dir / rel).parent.mkdir(parents=True, exist_ok=True)

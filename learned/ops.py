@@ -43,6 +43,7 @@ from torch import Tensor
 from cmax.loss_kernels import TimestampLoss, normalize_mode
 
 __all__ = [
+    "NonFiniteInputError",
     "NumbaTimestampLoss",
     "batched_timestamp_loss_op",
     "concat_samples",
@@ -189,7 +190,7 @@ def _timestamp_loss_raw(x: Tensor, y: Tensor, tau: Tensor, pol: Tensor, u: Tenso
             # a sum is finite when every entry is (and is cheaper than isfinite(...).all()): NaN events
             # would otherwise be dropped silently by the kernel's bounds checks
             if not np.isfinite(a.sum()) and not np.isfinite(a).all():
-                raise ValueError(f"timestamp loss: {name} holds NaN/inf")
+                raise NonFiniteInputError(f"timestamp loss: {name} holds NaN/inf")
             args.append(a)
         p = ps[sl].astype(np.int64, copy=False)
         lo, hi = p.min(), p.max()
@@ -301,6 +302,11 @@ def reduce_losses(losses: Tensor, reduction: str) -> Tensor:
     if reduction == "none":
         return losses
     raise ValueError(f"reduction must be one of {_REDUCTIONS}, got {reduction!r}")
+
+
+class NonFiniteInputError(ValueError):
+    """An event coordinate, time or flow given to the timestamp loss holds NaN or inf (a diverged network's
+    flow, say); both backends raise it (the trainer stops on it as on a non-finite loss)."""
 
 
 def _check_inputs(x, y, tau, pol, u, v, offsets, height, width, tau_refs, eps):

@@ -34,6 +34,7 @@ from cmax.loss_kernels import normalize_mode
 
 from .ops import (
     _REDUCTIONS,
+    NonFiniteInputError,
     _as_offsets,
     _check_inputs,
     batched_timestamp_loss_op,
@@ -45,8 +46,12 @@ __all__ = ["TimestampLossModule", "pick_backend", "timestamp_loss", "timestamp_l
 _BACKENDS = ("auto", "numba", "torch")
 
 
-def _validate_values(pol: Tensor, offsets: Tensor, n: int) -> None:
-    """Data checks (they synchronise a GPU; skipped while compiling)."""
+def _validate_values(pol: Tensor, offsets: Tensor, n: int, values=()) -> None:
+    """Data checks (they synchronise a GPU; skipped while compiling): ``values`` are (name, tensor) pairs that
+    must be finite (NaN would otherwise turn the loss NaN with no word of where it came from)."""
+    for name, t in values:
+        if not bool(torch.isfinite(t.detach().sum())) and not bool(torch.isfinite(t.detach()).all()):
+            raise NonFiniteInputError(f"timestamp loss: {name} holds NaN/inf")
     if n and (int(pol.min()) < 0 or int(pol.max()) > 1):
         raise ValueError(f"timestamp loss: pol must be a channel index 0/1, got values in "
                          f"[{int(pol.min())}, {int(pol.max())}]")
@@ -125,7 +130,9 @@ def timestamp_loss_torch(x: Tensor, y: Tensor, tau: Tensor, pol: Tensor, u: Tens
             ``False`` / ``"none"``: the plain sum; ``"soft"``: divide by the soft cell count
             ``sum_q S1 / (S1 + eps)`` (see :mod:`cmax.loss_kernels`).
         reduction: ``"mean"`` / ``"sum"`` over samples, or ``"none"`` for the (B,) losses.
-        validate: check pol and offsets values (a GPU sync; skipped automatically under torch.compile).
+        validate: check pol and offsets values, and that x, y, tau, u and v are finite
+            (:class:`learned.ops.NonFiniteInputError`, as the numba backend raises; a GPU sync; skipped
+            automatically under torch.compile).
 
     Returns:
         a scalar (or (B,)) tensor.
@@ -136,7 +143,7 @@ def timestamp_loss_torch(x: Tensor, y: Tensor, tau: Tensor, pol: Tensor, u: Tens
     if reduction not in _REDUCTIONS:
         raise ValueError(f"reduction must be one of {_REDUCTIONS}, got {reduction!r}")
     if validate and not torch.compiler.is_compiling():
-        _validate_values(pol, offs, x.shape[0])
+        _validate_values(pol, offs, x.shape[0], (("x", x), ("y", y), ("tau", tau), ("u", u), ("v", v)))
     losses = _per_sample_losses(x, y, tau, pol, u, v, offs, int(height), int(width), tau_refs, float(eps),
                                 normalize_mode(normalize))
     return reduce_losses(losses, reduction)

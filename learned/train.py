@@ -48,8 +48,9 @@ local minima with its global search; no ground truth anywhere) pull the network 
 while the timestamp loss trains alongside. The checkpoint kept for the demo
 (``learned/checkpoints/``) was trained so.
 
-A non-finite loss or gradient stops the run with :class:`TrainingError` naming the step, before the
-optimiser step; the last good checkpoint is kept as it was.
+A non-finite loss or gradient (or a NaN/inf flow given to the loss) stops the run with
+:class:`TrainingError` naming the step, before the optimiser step; the last good checkpoint is kept as it
+was.
 
 Several processes (``torchrun --nproc_per_node K -m scripts.cli train ...``; :func:`init_distributed_from_env`
 joins the group, gloo on CPU, NCCL on GPUs): the network is wrapped in ``DistributedDataParallel``, each
@@ -100,6 +101,7 @@ except ImportError:  # Python 3.10: the tomli backport, if installed
 from .dataset import EventWindowDataset, collate_event_windows
 from .losses import flow_loss, teacher_loss
 from .network import WIDTHS, FlowNet
+from .ops import NonFiniteInputError
 
 __all__ = [
     "CHECKPOINT_FORMAT",
@@ -893,7 +895,12 @@ def _run_training(config, run_dir: Path, ckpt: dict | None, model: torch.nn.Modu
                 scheduler.step()
                 dataset.set_epoch(epoch)
             t0 = time.perf_counter()
-            terms = step_terms(batch)
+            try:
+                terms = step_terms(batch)
+            except NonFiniteInputError as exc:  # the network's flow (or a batch) held NaN/inf
+                raise TrainingError(f"step {step + 1}: {exc} on the batch of epoch {epoch}, samples "
+                                    f"{batches.batch(epoch, position)}; stopped, the last good checkpoint is "
+                                    f"kept ({_last_good(ckpt_path)})") from exc
             loss = terms["loss"]
             if not bool(torch.isfinite(loss)):
                 samples = batches.batch(epoch, position)

@@ -728,7 +728,9 @@ def _run_tables(args) -> int:
                   "show them with --sequences", file=sys.stderr)
     print(text, end="" if text.endswith("\n") else "\n")
     if args.out is not None:
-        print(f"cmax tables: -> {write_text_atomic(args.out, text)}", file=sys.stderr)
+        replaced = Path(args.out).exists()
+        print(f"cmax tables: -> {write_text_atomic(args.out, text)}{' (replaced)' if replaced else ''}",
+              file=sys.stderr)
     return 0
 
 
@@ -1058,13 +1060,14 @@ def _add_baseline(p: argparse.ArgumentParser) -> None:
 
 
 def _run_baseline(args) -> int:
+    from cmax.atomic import commit_temp, discard_temp, make_temp
     from cmax.camera import CameraError, PinholeCamera
     from cmax.result_file import write_result
     from eval.baselines import (
         egodepth_baseline,
         load_training_statistics,
-        save_training_statistics,
         training_statistics,
+        training_statistics_json,
     )
     from eval.calibration import CalibrationError, read_camera
     from eval.mvsec_gt import MvsecGTError
@@ -1090,9 +1093,18 @@ def _run_baseline(args) -> int:
         raise CliError(_calib_error(path, exc)) from exc
     except MvsecGTError as exc:
         raise CliError(f"{'--train-gt' if args.train_gt is not None else '--train-stats'}: {exc}") from exc
-    if args.save_stats is not None:
-        print(f"cmax baseline: statistics -> {save_training_statistics(stats, args.save_stats, args.train_gt)}")
-    out = write_result(args.out, base)
+    # the statistics wait in a temporary until the result is written: a failed or killed write leaves
+    # neither file (a rerun is not refused for a statistics file alone)
+    stats_tmp = None
+    try:
+        if args.save_stats is not None:
+            stats_tmp = make_temp(args.save_stats)
+            stats_tmp.write_text(training_statistics_json(stats, args.train_gt), encoding="utf-8")
+        out = write_result(args.out, base)
+        if stats_tmp is not None:
+            print(f"cmax baseline: statistics -> {commit_temp(stats_tmp, args.save_stats)}")
+    finally:
+        discard_temp(stats_tmp)
     v = stats.mean_velocity_m_per_s
     print(f"cmax baseline: {len(base)} windows, depth {stats.mean_depth_m:.3f} m, velocity "
           f"({v[0]:.3f}, {v[1]:.3f}, {v[2]:.3f}) m/s, no rotation -> {out}")

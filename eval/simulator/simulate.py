@@ -507,6 +507,7 @@ def write_result(result: SimResult, out_dir, name: str) -> dict:
     import shutil
     import tempfile
 
+    from cmax import interrupts
     from cmax.atomic import remove_stale_temps, require_free, temp_prefix
 
     final = Path(out_dir)
@@ -522,24 +523,26 @@ def write_result(result: SimResult, out_dir, name: str) -> dict:
         paths = _write_result_files(result, tmp, name)
         keys = ("data", "gt", "calib_dir")
         targets = {k: final / paths[k].name for k in keys}
-        # the earlier outputs are moved aside first (files, folders or links alike), and back if a move fails
+        # the earlier outputs are moved aside first (files, folders or links alike), and back if a move fails;
+        # a Ctrl-C waits for the moves (or their undoing) to finish
         old = tmp / "earlier"
         old.mkdir()
         aside, done = {}, []
-        try:
-            for k in keys:
-                if targets[k].exists() or targets[k].is_symlink():
-                    os.replace(targets[k], old / targets[k].name)
-                    aside[k] = old / targets[k].name
-            for k in keys:
-                os.replace(paths[k], targets[k])
-                done.append(k)
-        except BaseException:
-            for k in reversed(done):
-                os.replace(targets[k], paths[k])
-            for k, earlier in aside.items():
-                os.replace(earlier, targets[k])
-            raise
+        with interrupts.deferred():
+            try:
+                for k in keys:
+                    if targets[k].exists() or targets[k].is_symlink():
+                        os.replace(targets[k], old / targets[k].name)
+                        aside[k] = old / targets[k].name
+                for k in keys:
+                    os.replace(paths[k], targets[k])
+                    done.append(k)
+            except BaseException:
+                for k in reversed(done):
+                    os.replace(targets[k], paths[k])
+                for k, earlier in aside.items():
+                    os.replace(earlier, targets[k])
+                raise
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     calib = targets["calib_dir"]

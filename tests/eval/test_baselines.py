@@ -1,6 +1,7 @@
 """The constant-depth / zero-rotation / mean-translation baseline (eval.baselines, cmax baseline)."""
 
 import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -68,7 +69,7 @@ def test_missing_gt_is_an_error(tmp_path):
         training_statistics([])
 
 
-def test_cli(tmp_path, capsys):
+def test_cli(tmp_path, capsys, monkeypatch):
     rng = np.random.default_rng(1)
     gt = _gt(tmp_path / "a_gt.hdf5", 2.0, 5.0, rng)
     like = write_result(tmp_path / "like.h5", _like())
@@ -119,3 +120,22 @@ def test_cli(tmp_path, capsys):
     assert main(["baseline", "--like", str(like), "--train-stats", str(stats_path), "--calib", str(calib), "--out",
                  str(tmp_path / "b6.h5"), "--save-stats", str(tmp_path / "s2.json")]) == 2
     assert "--save-stats needs --train-gt" in capsys.readouterr().err
+    # a result write that fails (a full disk, say) leaves no statistics file either, nor a temporary: the
+    # rerun is not refused for a statistics file alone
+    import cmax.atomic
+    import cmax.result_file
+
+    def full_disk(path, result):
+        raise OSError(28, "No space left on device", str(path))
+
+    run = ["baseline", "--like", str(like), "--train-gt", str(gt), "--calib", str(calib), "--out",
+           str(tmp_path / "b7.h5"), "--save-stats", str(tmp_path / "s7.json")]
+    with monkeypatch.context() as m:
+        m.setattr(cmax.result_file, "write_result", full_disk)
+        assert main(run) != 0
+    assert "No space left" in capsys.readouterr().err
+    assert not (tmp_path / "s7.json").exists() and not (tmp_path / "b7.h5").exists()
+    assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(".") and cmax.atomic.host_tag() in p.name]
+    assert main(run) == 0
+    saved = json.loads((tmp_path / "s7.json").read_text())
+    assert saved["train_gt"] == ["a_gt.hdf5"] and saved["mean_depth_m"] == pytest.approx(5.0, abs=0.01)

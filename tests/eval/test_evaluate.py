@@ -378,6 +378,48 @@ def test_figures_written(seq, tmp_path):
         assert (tmp_path / "out" / rel).read_bytes()[:8] == PNG
 
 
+def test_a_ctrl_c_during_the_figure_renames_waits_for_them(seq, tmp_path, monkeypatch):
+    """A Ctrl-C while the new figures are moved in is held until they and the new metrics.json are all in
+    place, then raised: the folder never holds the earlier metrics.json beside figures it did not draw."""
+    import os
+    import signal
+    from pathlib import Path
+
+    out = tmp_path / "out"
+    run(seq, make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V * 0.8), out, figures=2)
+    old_png = (out / "figures" / "window_00000.png").read_bytes()
+    pred = make_pred(tmp_path / "p2.h5", seq["data"], 1, lambda k, t0, t1: V * 0.5)
+    real = os.replace
+    moved_in = []  # the final renames: into out/figures/, and out/metrics.json
+
+    def replace(src, dst):
+        if Path(dst).parent == out / "figures" or Path(dst) == out / "metrics.json":
+            if not moved_in:
+                os.kill(os.getpid(), signal.SIGINT)  # as a terminal's Ctrl-C, before the first of them
+                for _ in range(100):  # the handler runs at the next bytecodes
+                    sum(range(1000))
+            moved_in.append(Path(dst).name)
+        return real(src, dst)
+
+    monkeypatch.setattr(ev_mod.os, "replace", replace)
+    # (Ctrl-C as a terminal delivers it, also where the tests run with SIGINT ignored: nohup, a background job)
+    outer = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            run(seq, pred, out, figures=2, overwrite=True)
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    finally:
+        signal.signal(signal.SIGINT, outer)
+    monkeypatch.setattr(ev_mod.os, "replace", real)
+    assert moved_in == ["window_00000.png", "window_00015.png", "metrics.json"]
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["files"]["pred"] == str((tmp_path / "p2.h5").resolve())
+    assert (out / "figures" / "window_00000.png").read_bytes() != old_png
+    assert not [p.name for p in out.iterdir() if p.name.endswith(".tmp")]
+    ref = run(seq, pred, tmp_path / "ref", figures=2)
+    assert m["sequence_metrics"] == ref["sequence_metrics"]
+
+
 # ------------------------------------------------------------------------------------- depth, egomotion
 
 def body_velocities(windows):

@@ -9,7 +9,7 @@ import torch
 
 import learned.torch_loss as tl
 from cmax.loss_kernels import timestamp_loss as cmax_loss
-from learned.ops import batched_timestamp_loss_op
+from learned.ops import NonFiniteInputError, batched_timestamp_loss_op
 from learned.torch_loss import TimestampLossModule, pick_backend, timestamp_loss, timestamp_loss_torch
 from tests import naive
 
@@ -192,6 +192,17 @@ def test_module_and_bad_input():
         TimestampLossModule(H, W, backend="gpu")
     with pytest.raises(ValueError, match="1-D"):
         timestamp_loss_torch(x[None], y, tau, pol, u, v, H, W)
+    # NaN / inf in any coordinate, time or flow: the numba op's error, not a silent NaN loss
+    for i, name in ((0, "x"), (1, "y"), (2, "tau"), (4, "u"), (5, "v")):
+        for bad in (float("nan"), float("inf")):
+            args = list(arrays)
+            args[i] = args[i].clone()
+            args[i][7] = bad
+            for fn in (timestamp_loss_torch, batched_timestamp_loss_op):
+                with pytest.raises(NonFiniteInputError, match=f"{name} holds NaN/inf"):
+                    fn(*args, H, W) if fn is timestamp_loss_torch else fn(*args, None, H, W)
+    # (unchecked with validate=False, as under torch.compile: the NaN goes through to the loss)
+    assert torch.isnan(timestamp_loss_torch(x, y, tau, pol, u * float("nan"), v, H, W, validate=False))
 
 
 def test_twin_inside_torch_compile():

@@ -124,6 +124,25 @@ def test_nan_stops_keeps_last_good_checkpoint_and_resume_recovers(straight, sim_
     assert _same_weights(run / "checkpoint.pt", tmp_path / "checkpoint.pt")
 
 
+def test_a_nan_flow_stops_the_run_naming_the_step(sim_file, tmp_path, monkeypatch):
+    """A diverged network's NaN flow: the loss op refuses it (it would drop those events silently), and the
+    run stops as on a NaN loss, naming the step, with the last good checkpoint kept."""
+    real = train_mod._loss_fn
+    calls = {"n": 0}
+
+    def hooked(flows, batch, config, step=0):
+        calls["n"] += 1
+        if calls["n"] == 5:
+            flows = [f * float("nan") for f in flows]
+        return real(flows, batch, config, step)
+
+    monkeypatch.setattr(train_mod, "_loss_fn", hooked)
+    with pytest.raises(TrainingError, match=r"step 5: timestamp loss: u holds NaN/inf on the batch of epoch 0, "
+                                            r"samples .*last good checkpoint is kept.*step 3"):
+        train(CFG, sim_file, tmp_path, progress=False)
+    assert load_checkpoint(tmp_path / "checkpoint.pt")["step"] == 3
+
+
 def test_refuses_other_architecture_config_and_overwrite(straight, sim_file):
     _, run = straight
     with pytest.raises(CheckpointError, match="another architecture"):

@@ -49,10 +49,13 @@ def test_tables_prints_the_method_row(evaluated, tmp_path, capsys):
     row = next(line for line in stdout.splitlines() if "| ours |" in line)
     assert row == "| dt = 1 frame | ours | - | - | 1.00 | 0.0 | - | - | - | - |"
     assert "(published)" not in stdout
-    rc, stdout, _ = cli(capsys, "tables", out, "--published", "--format", "latex", "--out", tmp_path / "t.tex")
+    rc, stdout, err = cli(capsys, "tables", out, "--published", "--format", "latex", "--out", tmp_path / "t.tex")
     assert rc == 0
     assert r"ours & - & - & 1.00 & 0.0" in stdout and "Zhu et al. 2019 (published)" in stdout
     assert (tmp_path / "t.tex").read_text() == stdout
+    assert "(replaced)" not in err
+    rc, again, err = cli(capsys, "tables", out, "--out", tmp_path / "t.tex")  # markdown over the LaTeX file
+    assert rc == 0 and err.strip().endswith("t.tex (replaced)") and (tmp_path / "t.tex").read_text() == again
 
 
 def test_tables_other_sequences(tmp_path, capsys):

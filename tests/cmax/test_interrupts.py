@@ -1,0 +1,66 @@
+"""cmax.interrupts.deferred: a Ctrl-C held back until a block of renames has finished."""
+
+from __future__ import annotations
+
+import os
+import signal
+
+import pytest
+
+from cmax import interrupts
+
+
+def _ctrl_c():
+    os.kill(os.getpid(), signal.SIGINT)  # as a terminal's Ctrl-C
+    for _ in range(100):  # the handler runs at the next bytecodes
+        sum(range(1000))
+
+
+@pytest.fixture
+def default_sigint():
+    # (Ctrl-C as a terminal delivers it, also where the tests run with SIGINT ignored: nohup, a background job)
+    outer = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, outer)
+
+
+def test_the_block_finishes_then_the_ctrl_c_is_raised(default_sigint):
+    done = []
+    with pytest.raises(KeyboardInterrupt):
+        with interrupts.deferred():
+            _ctrl_c()
+            done.append("after the signal")
+    assert done == ["after the signal"]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    with interrupts.deferred():  # no Ctrl-C: nothing raised
+        done.append("quiet")
+    assert done[-1] == "quiet" and not interrupts.requested()
+
+
+def test_inside_recording_the_held_ctrl_c_is_recorded(default_sigint):
+    with interrupts.recording():
+        with pytest.raises(KeyboardInterrupt):
+            with interrupts.deferred():
+                _ctrl_c()
+                assert not interrupts.requested()  # held, not handled yet
+        assert interrupts.requested()  # recording's handler had it: a loop's check() stops too
+        with pytest.raises(KeyboardInterrupt):
+            interrupts.check()
+    assert not interrupts.requested()
+
+
+def test_an_error_in_the_block_goes_through_and_the_handler_is_restored(default_sigint):
+    with pytest.raises(OSError, match="disk"):
+        with interrupts.deferred():
+            raise OSError("disk")
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_where_ctrl_c_is_ignored_the_block_runs_as_it_is():
+    outer = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        with interrupts.deferred():
+            assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+            _ctrl_c()  # ignored
+    finally:
+        signal.signal(signal.SIGINT, outer)
