@@ -15,7 +15,11 @@ and maps the solver's dense outputs back to the raw grid, where the events, MVSE
   1 % on MVSEC), the inverse depth is divided by it, to the raw camera's z of ``depth_image_raw``;
 * the flow at ``p`` is the rectified flow at ``q`` through the inverse of the maps' Jacobian
   ``J = dq / dp`` (central differences): a velocity ``dq/dt`` on the rectified grid is
-  ``dp/dt = J^-1 dq/dt`` on the raw one.
+  ``dp/dt = J^-1 dq/dt`` on the raw one;
+* where ``q`` lies beyond the rectified image (18 % of the raw pixels of MVSEC's fisheye lenses, up to
+  about 135 px beyond it), the fields are those at the image's nearest point, except for the rotation's
+  part of the flow, which is the rotation's own at ``q`` when the solver's camera is given
+  (:meth:`RawGrid.rotating_flow`).
 
 Velocities (``w``, ``v``) are the camera's and need no change. For the stereo solver the right camera's
 events are rectified too: :class:`RectifiedEventSource` wraps its event source.
@@ -114,14 +118,56 @@ class RawGrid:
 
     def flow(self, flow: np.ndarray) -> np.ndarray:
         """A flow (2, H, W) of the rectified grid (any unit of px per time), on the raw grid: ``J^-1`` times
-        the rectified flow at each raw pixel's rectified point; zero where the maps are not invertible."""
+        the rectified flow at each raw pixel's rectified point; zero where the maps are not invertible.
+        A raw pixel whose rectified point lies beyond the rectified image takes the flow at the nearest
+        point of the image (see :meth:`rotating_flow` for a rotation's own field there)."""
         f = np.asarray(flow)
         if f.shape != (2, *self.shape):
             raise ValueError(f"the flow is {f.shape}, the maps are {self.shape}")
+        return self._to_raw(sample_bilinear(f.astype(np.float64), self.map_x, self.map_y), f.dtype)
+
+    def _to_raw(self, fq: np.ndarray, dtype) -> np.ndarray:
+        """``J^-1`` times the rectified flow ``fq`` (2, H, W) at each raw pixel's rectified point."""
         j00, j01, j10, j11, ok = self._jinv
-        fq = sample_bilinear(f.astype(np.float64), self.map_x, self.map_y)
         raw = np.stack([j00 * fq[0] + j01 * fq[1], j10 * fq[0] + j11 * fq[1]])
-        return np.where(ok, raw, 0.0).astype(f.dtype)
+        return np.where(ok, raw, 0.0).astype(dtype)
+
+    def rotating_flow(self, flow: np.ndarray, camera, w) -> np.ndarray:
+        """:meth:`flow` of the field of a camera turning at ``w``, with the rotation's own field where a raw
+        pixel's rectified point ``q`` lies beyond the rectified image (a fisheye's periphery: up to about
+        135 px beyond it on MVSEC's lenses): ``R(q) w + (f(c) - R(c) w)``, ``c`` the image's nearest point
+        to ``q``, ``R`` the rotational basis of ``camera`` (:func:`cmax.motion_models.rotation_basis`, in
+        the flow's unit per unit of ``w``). The rotational part is then exact there; the rest of the field
+        (the translation's, which needs the depth beyond the image) stays the border's.
+
+        (Measured on simulated fisheye recordings, `benchmarks/README.md`: carrying the translational part
+        out too, at the border's inverse depth, made the drives' flow worse, since their scene beyond the
+        top of the image is farther than at its border.)
+
+        Args:
+            flow: (2, H, W) rectified flow (px per unit of time of ``w``).
+            camera: the rectified camera (:class:`cmax.camera.PinholeCamera`) of ``flow``'s grid.
+            w: (3,) angular velocity; not finite (no rotation estimated): :meth:`flow`.
+        """
+        from .motion_models import rotation_basis
+
+        f = np.asarray(flow)
+        if f.shape != (2, *self.shape):
+            raise ValueError(f"the flow is {f.shape}, the maps are {self.shape}")
+        w = np.asarray(w, np.float64).ravel()
+        if w.shape != (3,) or not np.all(np.isfinite(w)):
+            return self.flow(f)
+        h, wd = self.shape
+        fq = sample_bilinear(f.astype(np.float64), self.map_x, self.map_y)
+        cx = np.clip(self.map_x, 0.0, wd - 1.0)
+        cy = np.clip(self.map_y, 0.0, h - 1.0)
+        beyond = (cx != self.map_x) | (cy != self.map_y)
+        if np.any(beyond):
+            bu_q, bv_q = rotation_basis(camera, self.map_x[beyond], self.map_y[beyond])
+            bu_c, bv_c = rotation_basis(camera, cx[beyond], cy[beyond])
+            fq[0][beyond] += (bu_q - bu_c) @ w
+            fq[1][beyond] += (bv_q - bv_c) @ w
+        return self._to_raw(fq, f.dtype)
 
 
 @dataclass(frozen=True, eq=False)
@@ -129,13 +175,16 @@ class RectifiedSolver:
     """``solver`` (``solve(events, t0_s, t1_s, sensor_size, ...)``, an egomotion result) run on the window's
     events rectified by ``rectify`` (raw events -> rectified events), its dense flow and (H, W) outputs
     returned on the raw grid (module docstring). ``map_x``, ``map_y``: (H, W) rectified coordinates of each
-    raw pixel (the forward maps ``rectify`` applies); ``depth_ratio``: as :class:`RawGrid`'s."""
+    raw pixel (the forward maps ``rectify`` applies); ``depth_ratio``: as :class:`RawGrid`'s; ``camera``:
+    the solver's rectified camera, for the rotation's own flow beyond the rectified image
+    (:meth:`RawGrid.rotating_flow`; None: the flow at the image's nearest point)."""
 
     solver: object
     rectify: Callable[[Events], Events]
     map_x: np.ndarray
     map_y: np.ndarray
     depth_ratio: np.ndarray | None = None
+    camera: object = None
     _grid: RawGrid = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -151,14 +200,17 @@ class RectifiedSolver:
 
     def to_raw(self, result):
         """``result`` (a dataclass with ``flow_px_per_s`` (2, H, W), optionally ``inverse_depth`` (H, W) and
-        ``extras``) with its dense arrays moved from the rectified grid to the raw one."""
+        ``extras``) with its dense arrays moved from the rectified grid to the raw one; with a ``camera``
+        and a result with a finite ``angular_velocity_rad_per_s``, the flow by :meth:`RawGrid.rotating_flow`."""
         grid = self._grid
         flow = np.asarray(result.flow_px_per_s)
         if flow.shape != (2, *grid.shape):
             raise ValueError(f"the result's flow is {flow.shape}, the maps are {grid.shape}")
         changes = {}
+        w = getattr(result, "angular_velocity_rad_per_s", None)
         if np.any(flow):
-            changes["flow_px_per_s"] = grid.flow(flow)
+            changes["flow_px_per_s"] = (grid.flow(flow) if self.camera is None or w is None else
+                                        grid.rotating_flow(flow, self.camera, w))
         depth = getattr(result, "inverse_depth", None)
         if depth is not None and np.shape(depth) == grid.shape:
             changes["inverse_depth"] = grid.inverse_depth(depth)

@@ -204,13 +204,13 @@ def predict_egodepth(checkpoint: str | os.PathLike, data_file: str | os.PathLike
                         pose = pose.double().cpu()
                         uv = flow_from_disparity_pose(disp, pose, intr, baseline, bins)[0].numpy()
                     flow = (uv * (bins - 1) / (tn1 - tn0)).astype(np.float32)
-                    if grid is not None:
-                        flow = grid.flow(flow)
-                        disp = torch.from_numpy(grid.field(disp.numpy()))
                     r_rel, t_rel = pose_to_relative_motion(pose)
                     span = tn1 - tn0
                     extras["angular_velocity_rad_per_s"] = rotation_matrix_to_rotvec(r_rel)[0] / span
                     extras["linear_velocity"] = t_rel[0] / span
+                    if grid is not None:  # (beyond the rectified image, the rotation's own field)
+                        flow = grid.rotating_flow(flow, cam, extras["angular_velocity_rad_per_s"])
+                        disp = torch.from_numpy(grid.field(disp.numpy()))
                     with np.errstate(divide="ignore"):  # zero disparity: infinite depth (scored as such)
                         depth = cam.fx * baseline / disp[0, 0].numpy()
                     extras["depth_m"] = (depth if grid is None else grid.depth(depth)).astype(np.float32)

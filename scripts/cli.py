@@ -300,7 +300,7 @@ def _egomotion_solver(args, source):
             # the depth as the raw camera's z, where the raw grid's GT (depth_image_raw) is
             solver = RectifiedSolver(solver, partial(rectify_events, map_x=mx, map_y=my), mx, my,
                                      raw_depth_ratio(calib, mx, my) if calib.rectification_matrix is not None
-                                     and calib.projection_matrix is not None else None)
+                                     and calib.projection_matrix is not None else None, camera=cam)
             attrs["rectified_events"] = True
     except (CameraError, CalibrationError) as exc:
         raise CliError(_calib_error(path, exc)) from exc

@@ -71,3 +71,81 @@ def test_non_finite_map_entries_give_zero_flow_and_bad_shapes_fail():
         wrap.to_raw(_Result(np.ones((2, H + 1, W), np.float32)))
     with pytest.raises(ValueError, match="both be"):
         RectifiedSolver(None, None, mx, my[:-1])
+
+
+@dataclasses.dataclass(frozen=True)
+class _Rigid:
+    flow_px_per_s: np.ndarray
+    angular_velocity_rad_per_s: np.ndarray
+    linear_velocity: np.ndarray
+    inverse_depth: np.ndarray | None = None
+    extras: dict = dataclasses.field(default_factory=dict)
+
+
+def _field_at(cam, qx, qy, w, v=None, rho=0.0):
+    """The rigid field at the points (qx, qy) by the motion-field equations written out (pixels)."""
+    xn, yn = (qx - cam.cx) / cam.fx, (qy - cam.cy) / cam.fy
+    u = cam.fx * (xn * yn * w[0] - (1 + xn * xn) * w[1] + yn * w[2])
+    vv = cam.fy * ((1 + yn * yn) * w[0] - xn * yn * w[1] - xn * w[2])
+    if v is not None:
+        u = u + cam.fx * rho * (-v[0] + xn * v[2])
+        vv = vv + cam.fy * rho * (-v[1] + yn * v[2])
+    return u, vv
+
+
+def _magnifying_maps():
+    """A map whose raw periphery looks up to 3 px beyond the rectified image on every side; (mx, my, beyond)."""
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float64)
+    mx, my = 1.4 * (xx - 7.5) + 7.5, 1.5 * (yy - 5.5) + 5.5
+    return mx, my, (mx < 0) | (mx > W - 1) | (my < 0) | (my > H - 1)
+
+
+def test_beyond_the_rectified_image_a_rotation_s_own_field():
+    """A raw pixel whose rectified point lies beyond the image (a fisheye's periphery) gets the rotational
+    field at that point, not the border's."""
+    from cmax.camera import PinholeCamera
+    from cmax.motion_models import rigid_flow_dense
+
+    cam = PinholeCamera(14.0, 14.0, 7.3, 5.6, (H, W))
+    mx, my, beyond = _magnifying_maps()
+    assert 0.3 < beyond.mean() < 0.7
+    w = np.array([0.02, -0.05, 0.03])
+    res = _Rigid(rigid_flow_dense(cam, w).astype(np.float32), w, np.full(3, np.nan))
+    clamped = RectifiedSolver(None, None, mx, my).to_raw(res).flow_px_per_s
+    out = RectifiedSolver(None, None, mx, my, camera=cam).to_raw(res).flow_px_per_s
+    u, vv = _field_at(cam, mx, my, w)
+    want = np.stack([u / 1.4, vv / 1.5])  # J^-1 of the rectified field at q
+    err = np.abs(out - want)[:, beyond].max()
+    # (the field is sampled bilinearly between pixel centres, at the border too: not quite exact)
+    assert err < 0.01 * np.abs(want).max()
+    np.testing.assert_array_equal(out[:, ~beyond], clamped[:, ~beyond])  # inside the image nothing changes
+    assert np.abs(clamped - want)[:, beyond].max() > 100 * err  # the border's flow is far off out there
+
+
+def test_beyond_the_image_the_translation_s_part_stays_the_border_s():
+    """With a translation, only the rotational part is carried out: R(q) w + (f(c) - R(c) w), the rest of
+    the field (which needs the depth beyond the image) the nearest border point's."""
+    from cmax.camera import PinholeCamera
+    from cmax.motion_models import rigid_flow_dense
+    from cmax.rectified import RawGrid
+
+    cam = PinholeCamera(14.0, 14.0, 7.3, 5.6, (H, W))
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float64)
+    mx, my = xx + 0.0, yy + 4.0  # the bottom 4 rows of raw pixels look below the image
+    w, v = np.array([0.01, 0.02, -0.01]), np.array([0.1, 0.05, 1.0])
+    rho = 0.2 + 0.03 * yy  # the inverse depth grows down the image (a floor)
+    flow = rigid_flow_dense(cam, w, v, rho)
+    grid = RawGrid(mx, my)
+    out = grid.rotating_flow(flow, cam, w)
+    below = my > H - 1
+    cy = np.minimum(my, H - 1)
+    ru, rv = _field_at(cam, mx, my, w)
+    cu, cv = _field_at(cam, mx, cy, w, v, 0.2 + 0.03 * cy)
+    bu, bv = _field_at(cam, mx, cy, w)
+    np.testing.assert_allclose(out[0][below], (ru + cu - bu)[below], rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(out[1][below], (rv + cv - bv)[below], rtol=1e-9, atol=1e-9)
+    np.testing.assert_array_equal(out[:, ~below], grid.flow(flow)[:, ~below])
+    # no rotation estimated (NaN): the flow at the nearest point, as RawGrid.flow
+    np.testing.assert_array_equal(grid.rotating_flow(flow, cam, np.full(3, np.nan)), grid.flow(flow))
+    with pytest.raises(ValueError, match="maps are"):
+        grid.rotating_flow(flow[:, :-1], cam, w)
