@@ -48,6 +48,10 @@ Output, in ``out_dir`` (written atomically; nothing half-written):
                    "arpe_n_windows"},            # only where fewer windows have a translation to score
      "depth": {"10": m, "20": m, "30": m}, "depth_details": {...},      # when the result has metric depth
      "depth_scale_aligned": {"10": m, ...},   # instead, for a relative (monocular) inverse depth
+     "depth_by_rectified_region": {"inside": {"10": m, ...}, "beyond": {...}, "scores": "depth",
+                                   "beyond_fraction_of_raw_pixels": f, "calibration": path},
+                             # a result solved on rectified events (--rectify): the raw pixels whose
+                             # rectified point lies inside / beyond the rectified image, scored apart
      "figures": ["figures/window_00012.png", ...]}
 
   read by :func:`eval.tables.load_results`.
@@ -584,9 +588,11 @@ def _depth_times(inp: _Inputs):
     return dts, 0.5 * float(np.median(np.diff(dts))) if dts.size > 1 else float("inf"), raw
 
 
-def _evaluate_depth(inp: _Inputs, ks: list[int], key: str, align: bool = False) -> dict | None:
+def _evaluate_depth(inp: _Inputs, ks: list[int], key: str, align: bool = False,
+                    region: np.ndarray | None = None) -> dict | None:
     """The depth errors of windows ``ks`` (``{"depth": {threshold: error}, "details": ...}``); ``align``: of
-    the per-window median-scaled prediction (:func:`_depth_frame`), under ``"depth_scale_aligned"``."""
+    the per-window median-scaled prediction (:func:`_depth_frame`), under ``"depth_scale_aligned"``;
+    ``region``: (H, W) bool, only its pixels scored (the median scale still that of the whole frame)."""
     times = _depth_times(inp)
     if times is None:
         return None
@@ -596,6 +602,8 @@ def _evaluate_depth(inp: _Inputs, ks: list[int], key: str, align: bool = False) 
         if frame is None:
             skipped["no_gt_depth_or_events"] = skipped.get("no_gt_depth_or_events", 0) + 1
             continue
+        if region is not None:
+            frame = (frame[0], frame[1], frame[2] & region)
         # per threshold: a NaN/inf prediction at a pixel scored only at 30 m leaves the frame's 10 m figure
         scores = {}
         for c in _DEPTH_THRESHOLDS:
@@ -613,6 +621,50 @@ def _evaluate_depth(inp: _Inputs, ks: list[int], key: str, align: bool = False) 
     return {"depth_scale_aligned" if align else "depth": {str(int(c)): v["error_m"] for c, v in agg.items()},
             "details": {"source_key": key, "gt_key": gt_key, **scale,
                         "per_threshold": {str(int(c)): v for c, v in agg.items()}, "skipped": skipped}}
+
+
+def _rectified_region(inp: _Inputs) -> tuple[np.ndarray | None, str]:
+    """For a result solved on rectified events (its ``rectified_events`` attribute: ``cmax solve --rectify``,
+    ``cmax predict --model egodepth`` with ``rectify``), the raw pixels whose rectified point lies inside
+    the rectified image (the maps of the calibration the result names, ``calibration_file`` or
+    ``calibration``, of its ``camera``) and that calibration; else (None, why not, or "" for a result on raw
+    pixels)."""
+    attrs = inp.pred.attrs
+    if not attrs.get("rectified_events"):
+        return None, ""
+    named = attrs.get("calibration_file") or attrs.get("calibration")
+    from eval.calibration import CalibrationError, calibration_maps, find_camchain
+
+    try:
+        if not named or not Path(str(named)).exists():
+            raise CalibrationError(f"{named or 'no calibration'} not found")
+        right = attrs.get("camera") == "right"
+        maps = calibration_maps(find_camchain(named), need_right=right, sensor_size=tuple(inp.sensor_size))
+    except CalibrationError as exc:
+        return None, f"the depth is not scored apart inside and beyond the rectified image: {exc}"
+    mx, my = (maps.right_x, maps.right_y) if right else (maps.left_x, maps.left_y)
+    h, w = mx.shape
+    with np.errstate(invalid="ignore"):
+        inside = (mx >= -0.5) & (mx <= w - 0.5) & (my >= -0.5) & (my <= h - 0.5)
+    return inside, str(named)
+
+
+def _depth_by_rectified_region(inp: _Inputs, metrics: dict, ks: list[int], key: str, align: bool) -> None:
+    """``metrics["depth_by_rectified_region"]``: the depth errors apart at the raw pixels whose rectified point
+    lies inside the rectified image and at those beyond it (a fisheye's periphery: no events after the
+    rectification, the depth there the image border's), for a result solved on rectified events."""
+    inside, source = _rectified_region(inp)
+    if inside is None:
+        if source:
+            metrics.setdefault("notes", []).append(source)
+        return
+    name = "depth_scale_aligned" if align else "depth"
+    parts = {}
+    for part, region in (("inside", inside), ("beyond", ~inside)):
+        d = _evaluate_depth(inp, ks, key, align, region)
+        parts[part] = None if d is None else d.get(name)
+    metrics["depth_by_rectified_region"] = {
+        **parts, "scores": name, "beyond_fraction_of_raw_pixels": float(np.mean(~inside)), "calibration": source}
 
 
 def _depth_figures(inp: _Inputs, ks: list[int], key: str, out_dir: Path, count: int, sequence: str,
@@ -781,6 +833,7 @@ def _evaluate_extras_and_draw(inp: _Inputs, metrics: dict, records: list, by_k: 
                 if name in d:
                     metrics[name] = d[name]
             metrics["depth_details"] = {**d["details"], "n_depth_only_windows": len(depth_only)}
+            _depth_by_rectified_region(inp, metrics, depth_ks, depth_key, align)
             if figures > 0:
                 fig_paths += _depth_figures(inp, depth_ks, depth_key, stage, figures, sequence, method,
                                             align)

@@ -687,6 +687,13 @@ def _run_evaluate(args) -> int:
     if "depth_scale_aligned" in m:
         print("  depth error, median-scaled (a relative depth): "
               + ", ".join(f"{c} m: {_fmt(v, 3)} m" for c, v in m["depth_scale_aligned"].items()))
+    split = m.get("depth_by_rectified_region")
+    if split:
+        part = {k: ", ".join(f"{c} m: {_fmt(v, 3)}" for c, v in (split[k] or {}).items()) or "-"
+                for k in ("inside", "beyond")}
+        print(f"  depth error inside the rectified image: {part['inside']}; beyond it "
+              f"({100 * split['beyond_fraction_of_raw_pixels']:.0f} % of the raw pixels, their depth the "
+              f"border's): {part['beyond']}")
     print(f"  -> {m['path']}" + (f" (+ {len(m['figures'])} figures)" if m["figures"] else ""))
     return rc
 

@@ -299,6 +299,61 @@ def test_solve_rectify_on_a_fisheye_recording(fisheye_files, tmp_path, capsys):
     assert m["depth"]["10"] < 0.6 * base["depth"]["10"], (m["depth"], base["depth"])
 
 
+def test_depth_scored_apart_inside_and_beyond_the_rectified_image(fisheye_files, tmp_path, capsys):
+    """A --rectify result's depth is also scored apart at the raw pixels whose rectified point lies inside the
+    rectified image and at those beyond it: a prediction exact inside and 2 m off beyond scores 0 and 2."""
+    import dataclasses
+
+    from cmax.result_file import read_result, write_result
+    from eval.calibration import calibration_maps
+    from eval.mvsec_gt import MvsecGT
+
+    paths = fisheye_files["mvsec"]
+    pred = tmp_path / "rot.h5"
+    rc, _, err = _cli(capsys, "solve", paths["data"], "--out", pred, "--method", "rotation", "--calib",
+                      paths["calib_dir"], "--dt", 4, "--frame-step", 3, "--no-progress", "--rectify")
+    assert rc == 0, err
+    res = read_result(pred)
+    maps = calibration_maps(paths["camchain"], need_right=False)
+    h, w = maps.left_x.shape
+    inside = (maps.left_x >= -0.5) & (maps.left_x <= w - 0.5) & (maps.left_y >= -0.5) & (maps.left_y <= h - 0.5)
+    assert 0.1 < (~inside).mean() < 0.3
+    depth = np.full((len(res), h, w), np.nan, np.float32)
+    with MvsecGT(paths["gt"]) as gt:
+        ts = gt.depth_raw_ts
+        for k in range(len(res)):
+            g = gt.depth(int(np.argmin(np.abs(ts - res.t0_s[k]))), raw=True)
+            depth[k] = np.where(inside, g, g + 2.0)
+    made = dataclasses.replace(res, extras={**res.extras, "depth_m": depth})
+    write_result(tmp_path / "exact_inside.h5", made)
+    rc, out, err = _cli(capsys, "evaluate", "--data", paths["data"], "--gt", paths["gt"], "--pred",
+                        tmp_path / "exact_inside.h5", "--dt", 4, "--out", tmp_path / "ev", "--no-progress",
+                        "--all-windows", "--figures", 0)
+    assert rc == 0, err
+    m = json.loads((tmp_path / "ev" / "metrics.json").read_text())
+    split = m["depth_by_rectified_region"]
+    assert split["scores"] == "depth" and split["beyond_fraction_of_raw_pixels"] == pytest.approx((~inside).mean())
+    for c in ("10", "20", "30"):
+        assert split["inside"][c] == pytest.approx(0.0, abs=1e-5)
+        assert split["beyond"][c] == pytest.approx(2.0, abs=1e-4)
+        assert 0.0 < m["depth"][c] < 2.0
+    assert "depth error inside the rectified image: 10 m: 0.000" in out and "beyond it (" in out
+    # a result on raw pixels has no split; one whose calibration is gone gets a note instead
+    attrs = {k: v for k, v in made.attrs.items() if k != "rectified_events"}
+    write_result(tmp_path / "raw.h5", dataclasses.replace(made, attrs=attrs))
+    gone = {**made.attrs, "calibration_file": str(tmp_path / "nowhere.yaml")}
+    write_result(tmp_path / "gone.h5", dataclasses.replace(made, attrs=gone))
+    for name in ("raw", "gone"):
+        rc, _, err = _cli(capsys, "evaluate", "--data", paths["data"], "--gt", paths["gt"], "--pred",
+                          tmp_path / f"{name}.h5", "--dt", 4, "--out", tmp_path / f"ev_{name}", "--no-progress",
+                          "--all-windows", "--figures", 0)
+        assert rc == 0, err
+        m2 = json.loads((tmp_path / f"ev_{name}" / "metrics.json").read_text())
+        assert "depth_by_rectified_region" not in m2 and m2["depth"] == m["depth"]
+        notes = [n for n in m2.get("notes", []) if "rectified image" in n]
+        assert (notes != []) == (name == "gone") and all("nowhere.yaml not found" in n for n in notes)
+
+
 def test_egodepth_network_trains_and_predicts_on_rectified_fisheye_events(fisheye_files, tmp_path, capsys):
     """``rectify = true`` training and prediction on the fisheye file: the depth and flow come back on the raw
     grid, finite where the network saw events; ``cmax info`` says how far the lens's maps move a pixel."""
