@@ -61,9 +61,11 @@ def _can_set_handler() -> bool:
 @contextmanager
 def deferred():
     """Hold a Ctrl-C back while the block runs (a few renames that must all happen, or none): once the block
-    has finished it goes to the earlier SIGINT handler (:func:`recording`'s records it and raises
-    KeyboardInterrupt; Python's default raises it). Where no handler can be set the block runs as it is. (A
-    SIGKILL cannot be held back.)"""
+    has finished, or failed, it goes to the earlier SIGINT handler (:func:`recording`'s records it and raises
+    KeyboardInterrupt; Python's default raises it; a handler of its own, as the training loop's, gets up to
+    two presses, its "again: stop at once"). A KeyboardInterrupt raised so replaces an error of the block
+    (that error its context). Where no handler can be set the block runs as it is. (A SIGKILL cannot be
+    held back.)"""
     if not _can_set_handler():
         yield
         return
@@ -73,11 +75,10 @@ def deferred():
         yield
     finally:
         signal.signal(signal.SIGINT, previous if previous is not None else signal.SIG_DFL)
-    if held:
-        if callable(previous):
-            previous(signal.SIGINT, held[0])
-        else:  # (SIG_DFL, or a handler not set from Python)
-            raise KeyboardInterrupt
+        for frame in held[:2]:
+            if not callable(previous):  # (SIG_DFL, or a handler not set from Python)
+                raise KeyboardInterrupt
+            previous(signal.SIGINT, frame)
 
 
 @contextmanager

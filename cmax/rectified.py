@@ -17,9 +17,9 @@ and maps the solver's dense outputs back to the raw grid, where the events, MVSE
   ``J = dq / dp`` (central differences): a velocity ``dq/dt`` on the rectified grid is
   ``dp/dt = J^-1 dq/dt`` on the raw one;
 * where ``q`` lies beyond the rectified image (18 % of the raw pixels of MVSEC's fisheye lenses, up to
-  about 135 px beyond it), the fields are those at the image's nearest point, except for the rotation's
-  part of the flow, which is the rotation's own at ``q`` when the solver's camera is given
-  (:meth:`RawGrid.rotating_flow`).
+  about 135 px beyond it on the left lens, 160 px on the right), the fields are those at the image's
+  nearest point, except for the rotation's part of the flow, which is the rotation's own at ``q`` when the
+  solver's camera is given (:meth:`RawGrid.rotating_flow`).
 
 Velocities (``w``, ``v``) are the camera's and need no change. For the stereo solver the right camera's
 events are rectified too: :class:`RectifiedEventSource` wraps its event source.
@@ -135,7 +135,7 @@ class RawGrid:
     def rotating_flow(self, flow: np.ndarray, camera, w) -> np.ndarray:
         """:meth:`flow` of the field of a camera turning at ``w``, with the rotation's own field where a raw
         pixel's rectified point ``q`` lies beyond the rectified image (a fisheye's periphery: up to about
-        135 px beyond it on MVSEC's lenses): ``R(q) w + (f(c) - R(c) w)``, ``c`` the image's nearest point
+        135-160 px beyond it on MVSEC's lenses): ``R(q) w + (f(c) - R(c) w)``, ``c`` the image's nearest point
         to ``q``, ``R`` the rotational basis of ``camera`` (:func:`cmax.motion_models.rotation_basis`, in
         the flow's unit per unit of ``w``). The rotational part is then exact there; the rest of the field
         (the translation's, which needs the depth beyond the image) stays the border's.

@@ -1102,14 +1102,16 @@ def _run_baseline(args) -> int:
         raise CliError(f"{'--train-gt' if args.train_gt is not None else '--train-stats'}: {exc}") from exc
     # the statistics wait in a temporary until the result is written: a failed or killed write leaves
     # neither file (a rerun is not refused for a statistics file alone)
+    # (and a Ctrl-C waits for both to be in place)
     stats_tmp = None
     try:
         if args.save_stats is not None:
             stats_tmp = make_temp(args.save_stats)
             stats_tmp.write_text(training_statistics_json(stats, args.train_gt), encoding="utf-8")
-        out = write_result(args.out, base)
-        if stats_tmp is not None:
-            print(f"cmax baseline: statistics -> {commit_temp(stats_tmp, args.save_stats)}")
+        with interrupts.deferred():
+            out = write_result(args.out, base)
+            if stats_tmp is not None:
+                print(f"cmax baseline: statistics -> {commit_temp(stats_tmp, args.save_stats)}")
     finally:
         discard_temp(stats_tmp)
     v = stats.mean_velocity_m_per_s

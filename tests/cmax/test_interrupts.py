@@ -56,6 +56,30 @@ def test_an_error_in_the_block_goes_through_and_the_handler_is_restored(default_
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
 
 
+def test_a_ctrl_c_held_while_the_block_fails_is_not_lost(default_sigint):
+    with interrupts.recording():
+        with pytest.raises(KeyboardInterrupt) as caught:
+            with interrupts.deferred():
+                _ctrl_c()
+                raise OSError("disk")
+        assert isinstance(caught.value.__context__, OSError)  # the error kept as its context
+        assert interrupts.requested()
+
+
+def test_a_handler_of_its_own_gets_both_presses(default_sigint):
+    presses = []
+    outer = signal.signal(signal.SIGINT, lambda signum, frame: presses.append(signum))
+    try:
+        with interrupts.deferred():
+            _ctrl_c()
+            _ctrl_c()
+            _ctrl_c()
+            assert presses == []
+        assert presses == [signal.SIGINT, signal.SIGINT]  # (a third press adds nothing to "again")
+    finally:
+        signal.signal(signal.SIGINT, outer)
+
+
 def test_where_ctrl_c_is_ignored_the_block_runs_as_it_is():
     outer = signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:

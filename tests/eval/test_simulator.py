@@ -308,6 +308,31 @@ def test_write_and_read_back(tmp_path, monkeypatch):
     monkeypatch.undo()
     assert {p.name: p.read_bytes() for p in (paths["data"], paths["gt"], paths["camchain"])} == before
     assert sorted(p.name for p in (tmp_path / "a").iterdir()) == ["drv_calib", "drv_data.hdf5", "drv_gt.hdf5"]
+    # a Ctrl-C during the moves waits for them: the new three are all in place, then it is raised
+    import signal
+
+    (tmp_path / "a" / "drv_gt.hdf5").write_bytes(b"an earlier GT file")
+    pressed = []
+
+    def replace_ctrl_c(src, dst):
+        if Path(dst).parent == tmp_path / "a" and Path(src).parent.name.endswith(".tmp") and not pressed:
+            # the first move of a new file into place
+            pressed.append(dst)
+            os.kill(os.getpid(), signal.SIGINT)
+            for _ in range(100):  # the handler runs at the next bytecodes
+                sum(range(1000))
+        real_replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", replace_ctrl_c)
+    outer = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            write_result(mem, tmp_path / "a", "drv")
+    finally:
+        signal.signal(signal.SIGINT, outer)
+        monkeypatch.undo()
+    assert pressed and {p.name: p.read_bytes() for p in (paths["data"], paths["gt"], paths["camchain"])} == before
+    assert sorted(p.name for p in (tmp_path / "a").iterdir()) == ["drv_calib", "drv_data.hdf5", "drv_gt.hdf5"]
     # the temporary folder of a killed run is removed by the next write; a running process's is kept
     from cmax.atomic import host_tag
 

@@ -299,6 +299,31 @@ def test_solve_rectify_on_a_fisheye_recording(fisheye_files, tmp_path, capsys):
     assert m["depth"]["10"] < 0.6 * base["depth"]["10"], (m["depth"], base["depth"])
 
 
+@pytest.mark.parametrize("camera", ["left", "right"])
+@pytest.mark.parametrize("method", ["rotation", "egomotion"])
+def test_rectify_hands_the_solved_camera_to_the_raw_grid(fisheye_files, camera, method):
+    """``--rectify`` gives the rectified solve's own camera to the raw grid (the rotation's flow beyond the
+    rectified image is that camera's field): the right camera's for ``--camera right``."""
+    from cmax.mvsec import MvsecData
+    from cmax.rectified import RectifiedSolver
+    from scripts.cli import _egomotion_solver, build_parser
+
+    paths = fisheye_files["mvsec"]
+    args = build_parser().parse_args(["solve", str(paths["data"]), "--out", "unused.h5", "--method", method,
+                                      "--calib", str(paths["calib_dir"]), "--rectify", "--camera", camera])
+    stereo = read_camchain(paths["camchain"])
+    cal = stereo.right if camera == "right" else stereo.left
+    with MvsecData(paths["data"], camera) as source:
+        solver, attrs = _egomotion_solver(args, source)
+    assert isinstance(solver, RectifiedSolver) and attrs["rectified_events"]
+    P = np.asarray(cal.projection_matrix)
+    cam = solver.camera
+    assert (cam.fx, cam.fy, cam.cx, cam.cy) == pytest.approx((P[0, 0], P[1, 1], P[0, 2], P[1, 2]))
+    assert tuple(cam.sensor_size) == (130, 173)
+    maps = read_rectification_maps(paths["calib_dir"], "fish")
+    np.testing.assert_array_equal(solver.map_x, maps.right_x if camera == "right" else maps.left_x)
+
+
 def test_depth_scored_apart_inside_and_beyond_the_rectified_image(fisheye_files, tmp_path, capsys):
     """A --rectify result's depth is also scored apart at the raw pixels whose rectified point lies inside the
     rectified image and at those beyond it: a prediction exact inside and 2 m off beyond scores 0 and 2."""
