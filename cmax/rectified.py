@@ -19,7 +19,10 @@ and maps the solver's dense outputs back to the raw grid, where the events, MVSE
 * where ``q`` lies beyond the rectified image (18 % of the raw pixels of MVSEC's fisheye lenses, up to
   about 135 px beyond it on the left lens, 160 px on the right), the fields are those at the image's
   nearest point, except for the rotation's part of the flow, which is the rotation's own at ``q`` when the
-  solver's camera is given (:meth:`RawGrid.rotating_flow`).
+  solver's camera is given (:meth:`RawGrid.rotating_flow`);
+* or the solver works on a larger canvas that holds every raw pixel's rectified point (``offset``,
+  ``canvas_size``: :func:`eval.calibration.covering_canvas`, ``cmax solve --rectify-canvas covering``), on
+  which ``q`` lies at ``q + offset``, and the periphery's fields are measured.
 
 Velocities (``w``, ``v``) are the camera's and need no change. For the stereo solver the right camera's
 events are rectified too: :class:`RectifiedEventSource` wraps its event source.
@@ -67,12 +70,21 @@ class RectifiedEventSource:
 class RawGrid:
     """Moves dense fields from the rectified grid to the raw one (module docstring). ``map_x``, ``map_y``:
     (H, W) rectified coordinates of each raw pixel (the forward rectification maps); ``depth_ratio``:
-    optional (H, W) ``Z_raw / Z_rect`` of each raw pixel (None: the depths are left the rectified frame's)."""
+    optional (H, W) ``Z_raw / Z_rect`` of each raw pixel (None: the depths are left the rectified frame's).
+
+    ``offset`` ``(ox, oy)`` and ``canvas_size`` ``(Hc, Wc)``: the rectified fields lie on a canvas of that
+    size, on which a rectified point ``q`` is at ``q + offset`` (:func:`eval.calibration.covering_canvas`:
+    one that holds every raw pixel's rectified point); default: the rectified image itself (no offset, the
+    maps' size)."""
 
     map_x: np.ndarray
     map_y: np.ndarray
     depth_ratio: np.ndarray | None = None
+    offset: tuple = (0.0, 0.0)
+    canvas_size: tuple | None = None
     _jinv: tuple = field(init=False, repr=False)
+    _qx: np.ndarray = field(init=False, repr=False)
+    _qy: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         mx = np.asarray(self.map_x, dtype=np.float64)
@@ -93,15 +105,36 @@ class RawGrid:
             object.__setattr__(self, "depth_ratio", ratio)
         # J^-1 = [[d, -b], [-c, a]] / det; zero where the map has no finite, invertible entry
         object.__setattr__(self, "_jinv", (d * inv, -b * inv, -c * inv, a * inv, ok))
+        ox, oy = (float(v) for v in self.offset)
+        size = mx.shape if self.canvas_size is None else tuple(int(v) for v in self.canvas_size)
+        if not (np.isfinite(ox) and np.isfinite(oy)) or len(size) != 2 or min(size) < 1:
+            raise ValueError(f"offset must be 2 finite numbers and canvas_size (H, W) positive, got "
+                             f"{self.offset} and {self.canvas_size}")
+        object.__setattr__(self, "offset", (ox, oy))
+        object.__setattr__(self, "canvas_size", size)
+        # each raw pixel's point on the canvas
+        object.__setattr__(self, "_qx", self.map_x + ox)
+        object.__setattr__(self, "_qy", self.map_y + oy)
 
     @property
     def shape(self) -> tuple[int, int]:
+        """The raw grid's (H, W)."""
         return tuple(self.map_x.shape)
 
+    @property
+    def canvas_shape(self) -> tuple[int, int]:
+        """The rectified fields' (Hc, Wc)."""
+        return tuple(self.canvas_size)
+
+    def _check(self, shape, what: str) -> None:
+        if tuple(shape[-2:]) != self.canvas_shape:
+            raise ValueError(f"the {what} is {tuple(shape)}, the rectified canvas is {self.canvas_shape}")
+
     def field(self, image: np.ndarray) -> np.ndarray:
-        """A scalar field (..., H, W) of the rectified grid, on the raw grid (bilinear; its dtype kept)."""
+        """A scalar field (..., Hc, Wc) of the rectified canvas, on the raw grid (bilinear; its dtype kept)."""
         a = np.asarray(image)
-        return sample_bilinear(a.astype(np.float64), self.map_x, self.map_y).astype(a.dtype)
+        self._check(a.shape, "field")
+        return sample_bilinear(a.astype(np.float64), self._qx, self._qy).astype(a.dtype)
 
     def inverse_depth(self, image: np.ndarray) -> np.ndarray:
         """An inverse depth (H, W) of the rectified grid, on the raw grid: :meth:`field`, then over
@@ -122,9 +155,9 @@ class RawGrid:
         A raw pixel whose rectified point lies beyond the rectified image takes the flow at the nearest
         point of the image (see :meth:`rotating_flow` for a rotation's own field there)."""
         f = np.asarray(flow)
-        if f.shape != (2, *self.shape):
-            raise ValueError(f"the flow is {f.shape}, the maps are {self.shape}")
-        return self._to_raw(sample_bilinear(f.astype(np.float64), self.map_x, self.map_y), f.dtype)
+        if f.shape != (2, *self.canvas_shape):
+            raise ValueError(f"the flow is {f.shape}, the rectified canvas is {self.canvas_shape}")
+        return self._to_raw(sample_bilinear(f.astype(np.float64), self._qx, self._qy), f.dtype)
 
     def _to_raw(self, fq: np.ndarray, dtype) -> np.ndarray:
         """``J^-1`` times the rectified flow ``fq`` (2, H, W) at each raw pixel's rectified point."""
@@ -152,18 +185,19 @@ class RawGrid:
         from .motion_models import rotation_basis
 
         f = np.asarray(flow)
-        if f.shape != (2, *self.shape):
-            raise ValueError(f"the flow is {f.shape}, the maps are {self.shape}")
+        if f.shape != (2, *self.canvas_shape):
+            raise ValueError(f"the flow is {f.shape}, the rectified canvas is {self.canvas_shape}")
         w = np.asarray(w, np.float64).ravel()
         if w.shape != (3,) or not np.all(np.isfinite(w)):
             return self.flow(f)
-        h, wd = self.shape
-        fq = sample_bilinear(f.astype(np.float64), self.map_x, self.map_y)
-        cx = np.clip(self.map_x, 0.0, wd - 1.0)
-        cy = np.clip(self.map_y, 0.0, h - 1.0)
-        beyond = (cx != self.map_x) | (cy != self.map_y)
+        h, wd = self.canvas_shape
+        fq = sample_bilinear(f.astype(np.float64), self._qx, self._qy)
+        cx = np.clip(self._qx, 0.0, wd - 1.0)
+        cy = np.clip(self._qy, 0.0, h - 1.0)
+        beyond = (cx != self._qx) | (cy != self._qy)
         if np.any(beyond):
-            bu_q, bv_q = rotation_basis(camera, self.map_x[beyond], self.map_y[beyond])
+            # (canvas coordinates; ``camera``'s principal point is the canvas's)
+            bu_q, bv_q = rotation_basis(camera, self._qx[beyond], self._qy[beyond])
             bu_c, bv_c = rotation_basis(camera, cx[beyond], cy[beyond])
             fq[0][beyond] += (bu_q - bu_c) @ w
             fq[1][beyond] += (bv_q - bv_c) @ w
@@ -173,11 +207,12 @@ class RawGrid:
 @dataclass(frozen=True, eq=False)
 class RectifiedSolver:
     """``solver`` (``solve(events, t0_s, t1_s, sensor_size, ...)``, an egomotion result) run on the window's
-    events rectified by ``rectify`` (raw events -> rectified events), its dense flow and (H, W) outputs
+    events rectified by ``rectify`` (raw events -> rectified events), its dense flow and (Hc, Wc) outputs
     returned on the raw grid (module docstring). ``map_x``, ``map_y``: (H, W) rectified coordinates of each
-    raw pixel (the forward maps ``rectify`` applies); ``depth_ratio``: as :class:`RawGrid`'s; ``camera``:
-    the solver's rectified camera, for the rotation's own flow beyond the rectified image
-    (:meth:`RawGrid.rotating_flow`; None: the flow at the image's nearest point)."""
+    raw pixel (the forward maps ``rectify`` applies); ``depth_ratio``, ``offset`` and ``canvas_size``: as
+    :class:`RawGrid`'s (the rectified canvas the solver works on: ``rectify`` places the events on it, the
+    solver's camera is of its size); ``camera``: the solver's rectified camera, for the rotation's own flow
+    beyond the canvas (:meth:`RawGrid.rotating_flow`; None: the flow at the canvas's nearest point)."""
 
     solver: object
     rectify: Callable[[Events], Events]
@@ -185,10 +220,13 @@ class RectifiedSolver:
     map_y: np.ndarray
     depth_ratio: np.ndarray | None = None
     camera: object = None
+    offset: tuple = (0.0, 0.0)
+    canvas_size: tuple | None = None
     _grid: RawGrid = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "_grid", RawGrid(self.map_x, self.map_y, self.depth_ratio))
+        object.__setattr__(self, "_grid", RawGrid(self.map_x, self.map_y, self.depth_ratio, self.offset,
+                                                  self.canvas_size))
 
     @property
     def takes_reference_time(self) -> bool:
@@ -196,27 +234,35 @@ class RectifiedSolver:
         return bool(getattr(self.solver, "takes_reference_time", False))
 
     def __call__(self, events: Events, t0_s: float, t1_s: float, sensor_size=None, **kwargs):
-        return self.to_raw(self.solver(self.rectify(events), t0_s, t1_s, sensor_size, **kwargs))
+        # (the raw sensor's size is asked of the raw grid; the solver gets the canvas's)
+        if sensor_size is not None and tuple(sensor_size) != self._grid.shape:
+            raise ValueError(f"the events' sensor is {tuple(sensor_size)}, the maps are {self._grid.shape}")
+        canvas = None if sensor_size is None else self._grid.canvas_shape
+        return self.to_raw(self.solver(self.rectify(events), t0_s, t1_s, canvas, **kwargs))
 
     def to_raw(self, result):
-        """``result`` (a dataclass with ``flow_px_per_s`` (2, H, W), optionally ``inverse_depth`` (H, W) and
-        ``extras``) with its dense arrays moved from the rectified grid to the raw one; with a ``camera``
-        and a result with a finite ``angular_velocity_rad_per_s``, the flow by :meth:`RawGrid.rotating_flow`."""
+        """``result`` (a dataclass with ``flow_px_per_s`` (2, Hc, Wc), optionally ``inverse_depth`` (Hc, Wc)
+        and ``extras``) with its dense arrays moved from the rectified canvas to the raw grid; with a
+        ``camera`` and a result with a finite ``angular_velocity_rad_per_s``, the flow by
+        :meth:`RawGrid.rotating_flow`."""
         grid = self._grid
         flow = np.asarray(result.flow_px_per_s)
-        if flow.shape != (2, *grid.shape):
-            raise ValueError(f"the result's flow is {flow.shape}, the maps are {grid.shape}")
-        changes = {}
+        if flow.shape != (2, *grid.canvas_shape):
+            raise ValueError(f"the result's flow is {flow.shape}, the rectified canvas is {grid.canvas_shape}")
         w = getattr(result, "angular_velocity_rad_per_s", None)
-        if np.any(flow):
-            changes["flow_px_per_s"] = (grid.flow(flow) if self.camera is None or w is None else
-                                        grid.rotating_flow(flow, self.camera, w))
+        if not np.any(flow):
+            raw_flow = np.zeros((2, *grid.shape), flow.dtype)
+        elif self.camera is None or w is None:
+            raw_flow = grid.flow(flow)
+        else:
+            raw_flow = grid.rotating_flow(flow, self.camera, w)
+        changes = {"flow_px_per_s": raw_flow}
         depth = getattr(result, "inverse_depth", None)
-        if depth is not None and np.shape(depth) == grid.shape:
+        if depth is not None and np.shape(depth) == grid.canvas_shape:
             changes["inverse_depth"] = grid.inverse_depth(depth)
         extras = getattr(result, "extras", None)
         if isinstance(extras, dict):
-            moved = {k: grid.field(v) for k, v in extras.items() if np.shape(v) == grid.shape}
+            moved = {k: grid.field(v) for k, v in extras.items() if np.shape(v) == grid.canvas_shape}
             if moved:
                 changes["extras"] = {**extras, **moved}
-        return dataclasses.replace(result, **changes) if changes else result
+        return dataclasses.replace(result, **changes)

@@ -39,6 +39,7 @@ __all__ = [
     "RectificationMaps",
     "StereoCalibration",
     "calibration_maps",
+    "covering_canvas",
     "distort_equidistant",
     "distortion_note",
     "find_camchain",
@@ -406,15 +407,19 @@ def extrinsics_mismatch(stereo: StereoCalibration, *, rel_tol: float = 0.05,
             "the projection matrix's baseline; check that both come from the same calibration.")
 
 
-def rectify_events(events: Events, map_x, map_y, *, drop_outside: bool = True) -> Events:
-    """Events with rectified (non-integer) coordinates ``x' = map_x[y, x]``, ``y' = map_y[y, x]``.
+def rectify_events(events: Events, map_x, map_y, *, drop_outside: bool = True, offset=(0.0, 0.0),
+                   canvas_size=None) -> Events:
+    """Events with rectified (non-integer) coordinates ``x' = map_x[y, x] + ox``, ``y' = map_y[y, x] + oy``.
 
     Args:
         events: raw events on integer pixel centres inside the maps' (H, W).
         map_x, map_y: (H, W) forward rectification maps (see :func:`read_rectification_maps`).
-        drop_outside: drop events whose rectified position lies outside the sensor (more than half a
-            pixel beyond the border) and keep ``sensor_size = (H, W)``; if False, keep every event and
+        drop_outside: drop events whose rectified position lies outside the canvas (more than half a
+            pixel beyond its border) and keep ``sensor_size`` the canvas's; if False, keep every event and
             return ``sensor_size = None``. Events whose map entry is NaN/inf are always dropped.
+        offset: ``(ox, oy)`` added to the rectified coordinates, and ``canvas_size`` ``(Hc, Wc)`` the
+            canvas they are placed on (:func:`covering_canvas`); default: the rectified image itself, of
+            the maps' (H, W).
     Returns:
         New Events (same time order; polarity and time unchanged).
     """
@@ -432,13 +437,34 @@ def rectify_events(events: Events, map_x, map_y, *, drop_outside: bool = True) -
                                "(these look rectified already)")
     if len(events) and (xi.min() < 0 or yi.min() < 0 or xi.max() >= w or yi.max() >= h):
         raise CalibrationError(f"event coordinates outside the maps' {h}x{w} grid")
-    xr = map_x[yi, xi]
-    yr = map_y[yi, xi]
+    ox, oy = (float(v) for v in offset)
+    ch, cw = (h, w) if canvas_size is None else (int(canvas_size[0]), int(canvas_size[1]))
+    xr = map_x[yi, xi] + ox
+    yr = map_y[yi, xi] + oy
     keep = np.isfinite(xr) & np.isfinite(yr)
     if drop_outside:
-        keep &= (xr >= -0.5) & (xr <= w - 0.5) & (yr >= -0.5) & (yr <= h - 0.5)
+        keep &= (xr >= -0.5) & (xr <= cw - 0.5) & (yr >= -0.5) & (yr <= ch - 0.5)
     return Events(xr[keep].astype(np.float32), yr[keep].astype(np.float32), events.t[keep].copy(),
-                  events.p[keep].copy(), (h, w) if drop_outside else None)
+                  events.p[keep].copy(), (ch, cw) if drop_outside else None)
+
+
+def covering_canvas(*maps, margin_px: int = 1) -> tuple[tuple[int, int], tuple[int, int]]:
+    """``((ox, oy), (Hc, Wc))``: the smallest canvas, whole pixels, ``margin_px`` beyond, that holds the
+    rectified image (the maps' (H, W) at offset ``(ox, oy)``) and every raw pixel's rectified point of
+    the ``(map_x, map_y)`` pairs given (both cameras' for a stereo pair): a fisheye's periphery looks far
+    beyond its rectified image (MVSEC's lenses: up to 160 px)."""
+    if not maps:
+        raise CalibrationError("covering_canvas needs at least one (map_x, map_y) pair")
+    h, w = np.shape(maps[0][0])
+    lo_x, lo_y, hi_x, hi_y = 0.0, 0.0, w - 1.0, h - 1.0
+    for mx, my in maps:
+        mx, my = np.asarray(mx, np.float64), np.asarray(my, np.float64)
+        ok = np.isfinite(mx) & np.isfinite(my)
+        if ok.any():
+            lo_x, hi_x = min(lo_x, float(mx[ok].min())), max(hi_x, float(mx[ok].max()))
+            lo_y, hi_y = min(lo_y, float(my[ok].min())), max(hi_y, float(my[ok].max()))
+    ox, oy = int(np.ceil(-lo_x)) + margin_px, int(np.ceil(-lo_y)) + margin_px
+    return (ox, oy), (int(np.ceil(hi_y)) + oy + margin_px + 1, int(np.ceil(hi_x)) + ox + margin_px + 1)
 
 
 # ------------------------------------------------------------------------------- map text files

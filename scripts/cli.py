@@ -138,6 +138,10 @@ def _add_solve(p: argparse.ArgumentParser) -> None:
                    help="egomotion methods: rectify the events with the calibration folder's maps "
                         "(<scene>_{left,right}_{x,y}_map.txt) before solving, the dense outputs returned on the "
                         "raw pixel grid (real cameras with lens distortion; the simulator's maps are the identity)")
+    p.add_argument("--rectify-canvas", choices=("image", "covering"), default="image",
+                   help="with --rectify: solve on the rectified image (default), or on a larger canvas that "
+                        "holds every raw pixel's rectified point (a fisheye's periphery, whose events the "
+                        "image drops: better flow and depth there, the motion sometimes worse; slower)")
     p.add_argument("--smooth-velocity", type=float, default=None, metavar="SIGMA_S",
                    help="egomotion / stereo-egomotion: replace each ok window's linear velocity by the Gaussian-"
                         "weighted mean (sigma SIGMA_S seconds, e.g. 0.1) over the ok windows around it "
@@ -240,6 +244,7 @@ def _egomotion_solver(args, source):
     from eval.calibration import (
         CalibrationError,
         calibration_maps,
+        covering_canvas,
         raw_depth_ratio,
         read_camchain,
         read_camera,
@@ -263,6 +268,19 @@ def _egomotion_solver(args, source):
                                  sensor_size=tuple(source.sensor_size)) if args.rectify else None)
         if not args.rectify:
             _note_distortion(calib)
+        # the rectified canvas: the image itself, or one holding every raw pixel's rectified point, on which
+        # the cameras' principal points move by the offset
+        offset, canvas = (0, 0), None
+        if maps is not None and args.rectify_canvas == "covering":
+            pairs = [(maps.left_x, maps.left_y)] + ([(maps.right_x, maps.right_y)] if maps.right_x is not None
+                                                    else [])
+            offset, canvas = covering_canvas(*pairs)
+
+        def on_canvas(c):
+            return c if canvas is None else dataclasses.replace(c, cx=c.cx + offset[0], cy=c.cy + offset[1],
+                                                                sensor_size=canvas)
+
+        cam = on_canvas(cam)
         config = EgomotionConfig() if args.rigid_init is None else EgomotionConfig(rigid_init=args.rigid_init)
         config = _with_settings(config, args.settings)
         attrs = {"solver": config.to_attrs(), "calibration_file": str(path.resolve())}
@@ -276,12 +294,13 @@ def _egomotion_solver(args, source):
             if not isinstance(source, MvsecData) or camera_name != "left":
                 raise CliError("--method stereo-egomotion needs an MVSEC file and the left camera (the right "
                                "camera's events come from the same file)")
-            right_cam = _pinhole(stereo.right, "cam1")
+            right_cam = on_canvas(_pinhole(stereo.right, "cam1"))
             right = MvsecData(source.path, "right", tuple(source.sensor_size))
             _check_right_events(right, source, SYNC_TOLERANCE_S if args.stereo_max_offset_ms is None
                                 else args.stereo_max_offset_ms * 1e-3)
             if maps is not None:
-                right = RectifiedEventSource(right, partial(rectify_events, map_x=maps.right_x, map_y=maps.right_y))
+                right = RectifiedEventSource(right, partial(rectify_events, map_x=maps.right_x, map_y=maps.right_y,
+                                                            offset=offset, canvas_size=canvas))
             extra = {} if args.stereo_right_weight is None else {"refine_right_weight": args.stereo_right_weight}
             if args.no_static_depth:
                 extra["static_depth"] = False
@@ -298,10 +317,14 @@ def _egomotion_solver(args, source):
         if maps is not None:
             mx, my = (maps.right_x, maps.right_y) if camera_name == "right" else (maps.left_x, maps.left_y)
             # the depth as the raw camera's z, where the raw grid's GT (depth_image_raw) is
-            solver = RectifiedSolver(solver, partial(rectify_events, map_x=mx, map_y=my), mx, my,
+            solver = RectifiedSolver(solver, partial(rectify_events, map_x=mx, map_y=my, offset=offset,
+                                                     canvas_size=canvas), mx, my,
                                      raw_depth_ratio(calib, mx, my) if calib.rectification_matrix is not None
-                                     and calib.projection_matrix is not None else None, camera=cam)
+                                     and calib.projection_matrix is not None else None, camera=cam,
+                                     offset=offset, canvas_size=canvas)
             attrs["rectified_events"] = True
+            attrs["rectified_canvas"] = {"offset_px": list(offset), "size": list(canvas or mx.shape),
+                                         "kind": args.rectify_canvas}
     except (CameraError, CalibrationError) as exc:
         raise CliError(_calib_error(path, exc)) from exc
     if args.flicker_filter:  # on the raw events: flicker is a property of raw pixels
@@ -422,6 +445,8 @@ def _check_solve_args(args) -> None:
         raise CliError("--flicker-hz needs --flicker-filter")
     if args.rectify and args.method == "patch":
         raise CliError("--rectify applies to the egomotion methods (--method rotation|egomotion|stereo-egomotion)")
+    if args.rectify_canvas != "image" and not args.rectify:
+        raise CliError("--rectify-canvas needs --rectify")
 
 
 def _open_input(args):
@@ -692,8 +717,7 @@ def _run_evaluate(args) -> int:
         part = {k: ", ".join(f"{c} m: {_fmt(v, 3)}" for c, v in (split[k] or {}).items()) or "-"
                 for k in ("inside", "beyond")}
         print(f"  depth error inside the rectified image: {part['inside']}; beyond it "
-              f"({100 * split['beyond_fraction_of_raw_pixels']:.0f} % of the raw pixels, their depth the "
-              f"border's): {part['beyond']}")
+              f"({100 * split['beyond_fraction_of_raw_pixels']:.0f} % of the raw pixels): {part['beyond']}")
     print(f"  -> {m['path']}" + (f" (+ {len(m['figures'])} figures)" if m["figures"] else ""))
     return rc
 

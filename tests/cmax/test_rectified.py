@@ -67,7 +67,7 @@ def test_non_finite_map_entries_give_zero_flow_and_bad_shapes_fail():
     wrap = RectifiedSolver(None, None, mx, my)
     out = wrap.to_raw(_Result(np.ones((2, H, W), np.float32)))
     assert np.all(out.flow_px_per_s[:, 3, 4] == 0) and np.all(np.isfinite(out.flow_px_per_s))
-    with pytest.raises(ValueError, match="maps are"):
+    with pytest.raises(ValueError, match="rectified canvas is"):
         wrap.to_raw(_Result(np.ones((2, H + 1, W), np.float32)))
     with pytest.raises(ValueError, match="both be"):
         RectifiedSolver(None, None, mx, my[:-1])
@@ -147,5 +147,50 @@ def test_beyond_the_image_the_translation_s_part_stays_the_border_s():
     np.testing.assert_array_equal(out[:, ~below], grid.flow(flow)[:, ~below])
     # no rotation estimated (NaN): the flow at the nearest point, as RawGrid.flow
     np.testing.assert_array_equal(grid.rotating_flow(flow, cam, np.full(3, np.nan)), grid.flow(flow))
-    with pytest.raises(ValueError, match="maps are"):
+    with pytest.raises(ValueError, match="rectified canvas is"):
         grid.rotating_flow(flow[:, :-1], cam, w)
+
+
+def test_a_canvas_larger_than_the_image_with_an_offset():
+    """Fields on a covering canvas (eval.calibration.covering_canvas): a raw pixel reads the canvas at its
+    rectified point plus the offset; the solver is handed the canvas's size, the outputs come back raw."""
+    from eval.calibration import covering_canvas, rectify_events
+
+    mx, my, beyond = _magnifying_maps()
+    (ox, oy), (hc, wc) = covering_canvas((mx, my), (mx + 0.7, my - 0.4))
+    qx, qy = mx + ox, my + oy
+    # every rectified point of both pairs, and the rectified image itself, lie inside the canvas
+    for dx, dy in ((0.0, 0.0), (0.7, -0.4)):
+        assert (qx + dx).min() >= 0.5 and (qy + dy).min() >= 0.5
+        assert (qx + dx).max() <= wc - 1.5 and (qy + dy).max() <= hc - 1.5
+    assert ox >= 1 and oy >= 1 and ox + W <= wc and oy + H <= hc and (hc, wc) < (H + 12, W + 14)
+    yy, xx = np.mgrid[0:hc, 0:wc].astype(np.float64)
+    seen = {}
+
+    def solver(events, t0, t1, sensor_size):
+        seen["size"], seen["events"] = sensor_size, events
+        flow = np.stack([0.2 * xx - 1.0, 0.1 * yy + 0.5]).astype(np.float32)  # linear: bilinear is exact
+        return _Result(flow, (0.3 + 0.01 * xx + 0.02 * yy).astype(np.float32))
+
+    from functools import partial
+
+    from cmax.events import Events
+
+    wrap = RectifiedSolver(solver, partial(rectify_events, map_x=mx, map_y=my, offset=(ox, oy), canvas_size=(hc, wc)),
+                           mx, my, offset=(ox, oy), canvas_size=(hc, wc))
+    ev = Events(np.array([0.0, 15.0, 7.0], np.float32), np.array([0.0, 11.0, 5.0], np.float32),
+                np.array([0.0, 0.1, 0.2]), np.array([1, -1, 1], np.int8), (H, W))
+    out = wrap(ev, 0.0, 0.3, (H, W))
+    assert seen["size"] == (hc, wc) and seen["events"].sensor_size == (hc, wc)
+    np.testing.assert_allclose(seen["events"].x, qx[[0, 11, 5], [0, 15, 7]], rtol=1e-6)  # corner events kept
+    assert out.flow_px_per_s.shape == (2, H, W) and out.inverse_depth.shape == (H, W)
+    np.testing.assert_allclose(out.flow_px_per_s[0], (0.2 * qx - 1.0) / 1.4, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(out.flow_px_per_s[1], (0.1 * qy + 0.5) / 1.5, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(out.inverse_depth, 0.3 + 0.01 * qx + 0.02 * qy, rtol=1e-6)
+    with pytest.raises(ValueError, match="the events' sensor is"):
+        wrap(ev, 0.0, 0.3, (H + 1, W))
+    with pytest.raises(ValueError, match="rectified canvas is"):
+        wrap.to_raw(_Result(np.ones((2, H, W), np.float32)))  # the image's size, not the canvas's
+    # the image itself (the default): events beyond it are dropped
+    plain = rectify_events(ev, mx, my)
+    assert len(plain) == 1 and plain.sensor_size == (H, W)

@@ -379,6 +379,41 @@ def test_depth_scored_apart_inside_and_beyond_the_rectified_image(fisheye_files,
         assert (notes != []) == (name == "gone") and all("nowhere.yaml not found" in n for n in notes)
 
 
+def test_a_covering_canvas_measures_the_periphery(fisheye_files, tmp_path, capsys):
+    """``--rectify-canvas covering``: the rectified events of every raw pixel are kept, on a canvas that holds
+    them all, so the depth beyond the rectified image is measured rather than the border's."""
+    from cmax.result_file import read_result
+
+    paths = fisheye_files["mvsec"]
+    beyond, inside = {}, {}
+    for kind in ("image", "covering"):
+        pred = tmp_path / f"{kind}.h5"
+        rc, _, err = _cli(capsys, "solve", paths["data"], "--out", pred, "--method", "stereo-egomotion", "--calib",
+                          paths["calib_dir"], "--dt", 4, "--frame-step", 3, "--no-progress", "--rectify",
+                          "--rectify-canvas", kind)
+        assert rc == 0, err
+        res = read_result(pred)
+        assert res.flow_px_per_s.shape[-2:] == (130, 173) and res.extras["inverse_depth"].shape[-2:] == (130, 173)
+        canvas = res.attrs["rectified_canvas"]
+        assert canvas["kind"] == kind
+        if kind == "image":
+            assert canvas["offset_px"] == [0, 0] and canvas["size"] == [130, 173]
+        else:  # the fisheye's periphery reaches tens of pixels beyond the half-scale image on every side
+            assert min(canvas["offset_px"]) > 10 and canvas["size"][0] > 150 and canvas["size"][1] > 200
+        rc, out, err = _cli(capsys, "evaluate", "--data", paths["data"], "--gt", paths["gt"], "--pred", pred,
+                            "--dt", 4, "--out", tmp_path / f"ev_{kind}", "--no-progress", "--all-windows",
+                            "--figures", 0)
+        assert rc == 0, err
+        split = json.loads((tmp_path / f"ev_{kind}" / "metrics.json").read_text())["depth_by_rectified_region"]
+        beyond[kind], inside[kind] = split["beyond"]["10"], split["inside"]["10"]
+    # measured: beyond the image 0.95 -> 0.41 m, inside 0.55 -> 0.52 m
+    assert beyond["covering"] < 0.8 * beyond["image"], (beyond, inside)
+    assert inside["covering"] < 1.3 * inside["image"], (beyond, inside)
+    rc, _, err = _cli(capsys, "solve", paths["data"], "--out", tmp_path / "x.h5", "--method", "rotation", "--calib",
+                      paths["calib_dir"], "--dt", 4, "--rectify-canvas", "covering")
+    assert rc == 2 and "--rectify-canvas needs --rectify" in err
+
+
 def test_egodepth_network_trains_and_predicts_on_rectified_fisheye_events(fisheye_files, tmp_path, capsys):
     """``rectify = true`` training and prediction on the fisheye file: the depth and flow come back on the raw
     grid, finite where the network saw events; ``cmax info`` says how far the lens's maps move a pixel."""
