@@ -137,7 +137,7 @@ class RawGrid:
         return sample_bilinear(a.astype(np.float64), self._qx, self._qy).astype(a.dtype)
 
     def inverse_depth(self, image: np.ndarray) -> np.ndarray:
-        """An inverse depth (H, W) of the rectified grid, on the raw grid: :meth:`field`, then over
+        """An inverse depth (Hc, Wc) of the rectified canvas, on the raw grid: :meth:`field`, then over
         ``depth_ratio`` (the raw camera's z) when the grid has one."""
         a = np.asarray(image)
         out = self.field(a)
@@ -150,10 +150,11 @@ class RawGrid:
         return a if self.depth_ratio is None else (a * self.depth_ratio).astype(a.dtype)
 
     def flow(self, flow: np.ndarray) -> np.ndarray:
-        """A flow (2, H, W) of the rectified grid (any unit of px per time), on the raw grid: ``J^-1`` times
-        the rectified flow at each raw pixel's rectified point; zero where the maps are not invertible.
-        A raw pixel whose rectified point lies beyond the rectified image takes the flow at the nearest
-        point of the image (see :meth:`rotating_flow` for a rotation's own field there)."""
+        """A flow (2, Hc, Wc) of the rectified canvas (any unit of px per time), on the raw grid: ``J^-1``
+        times the rectified flow at each raw pixel's rectified point; zero where the maps are not
+        invertible. A raw pixel whose rectified point lies beyond the canvas (the rectified image, by
+        default) takes the flow at the canvas's nearest point (see :meth:`rotating_flow` for a rotation's
+        own field there)."""
         f = np.asarray(flow)
         if f.shape != (2, *self.canvas_shape):
             raise ValueError(f"the flow is {f.shape}, the rectified canvas is {self.canvas_shape}")
@@ -167,19 +168,21 @@ class RawGrid:
 
     def rotating_flow(self, flow: np.ndarray, camera, w) -> np.ndarray:
         """:meth:`flow` of the field of a camera turning at ``w``, with the rotation's own field where a raw
-        pixel's rectified point ``q`` lies beyond the rectified image (a fisheye's periphery: up to about
-        135-160 px beyond it on MVSEC's lenses): ``R(q) w + (f(c) - R(c) w)``, ``c`` the image's nearest point
-        to ``q``, ``R`` the rotational basis of ``camera`` (:func:`cmax.motion_models.rotation_basis`, in
-        the flow's unit per unit of ``w``). The rotational part is then exact there; the rest of the field
-        (the translation's, which needs the depth beyond the image) stays the border's.
+        pixel's rectified point ``q`` lies beyond the canvas (by default the rectified image; a fisheye's
+        periphery: up to about 135-160 px beyond it on MVSEC's lenses): ``R(q) w + (f(c) - R(c) w)``, ``c``
+        the canvas's nearest point to ``q``, ``R`` the rotational basis of ``camera``
+        (:func:`cmax.motion_models.rotation_basis`, in the flow's unit per unit of ``w``). The rotational
+        part is then exact there; the rest of the field (the translation's, which needs the depth beyond
+        the canvas) stays the border's.
 
         (Measured on simulated fisheye recordings, `benchmarks/README.md`: carrying the translational part
         out too, at the border's inverse depth, made the drives' flow worse, since their scene beyond the
         top of the image is farther than at its border.)
 
         Args:
-            flow: (2, H, W) rectified flow (px per unit of time of ``w``).
-            camera: the rectified camera (:class:`cmax.camera.PinholeCamera`) of ``flow``'s grid.
+            flow: (2, Hc, Wc) rectified flow on the canvas (px per unit of time of ``w``).
+            camera: the rectified camera (:class:`cmax.camera.PinholeCamera`) of ``flow``'s canvas (its
+                principal point the canvas's).
             w: (3,) angular velocity; not finite (no rotation estimated): :meth:`flow`.
         """
         from .motion_models import rotation_basis

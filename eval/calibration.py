@@ -452,7 +452,8 @@ def covering_canvas(*maps, margin_px: int = 1) -> tuple[tuple[int, int], tuple[i
     """``((ox, oy), (Hc, Wc))``: the smallest canvas, whole pixels, ``margin_px`` beyond, that holds the
     rectified image (the maps' (H, W) at offset ``(ox, oy)``) and every raw pixel's rectified point of
     the ``(map_x, map_y)`` pairs given (both cameras' for a stereo pair): a fisheye's periphery looks far
-    beyond its rectified image (MVSEC's lenses: up to 160 px)."""
+    beyond its rectified image (MVSEC's lenses: up to 160 px; a 450 x 586 canvas at (125, 87) for the 260
+    x 346 image). :class:`CalibrationError` above :data:`MAX_CANVAS_AREA_RATIO` times the image's area."""
     if not maps:
         raise CalibrationError("covering_canvas needs at least one (map_x, map_y) pair")
     h, w = np.shape(maps[0][0])
@@ -464,7 +465,17 @@ def covering_canvas(*maps, margin_px: int = 1) -> tuple[tuple[int, int], tuple[i
             lo_x, hi_x = min(lo_x, float(mx[ok].min())), max(hi_x, float(mx[ok].max()))
             lo_y, hi_y = min(lo_y, float(my[ok].min())), max(hi_y, float(my[ok].max()))
     ox, oy = int(np.ceil(-lo_x)) + margin_px, int(np.ceil(-lo_y)) + margin_px
-    return (ox, oy), (int(np.ceil(hi_y)) + oy + margin_px + 1, int(np.ceil(hi_x)) + ox + margin_px + 1)
+    size = (int(np.ceil(hi_y)) + oy + margin_px + 1, int(np.ceil(hi_x)) + ox + margin_px + 1)
+    if size[0] * size[1] > MAX_CANVAS_AREA_RATIO * h * w:
+        raise CalibrationError(f"a canvas holding every raw pixel's rectified point would be {size[0]} x {size[1]} "
+                               f"px, over {MAX_CANVAS_AREA_RATIO} times the {h} x {w} image (a lens wider than "
+                               "the rectification can hold); solve on the rectified image instead")
+    return (ox, oy), size
+
+
+#: :func:`covering_canvas` refuses a canvas of more than this many times the image's area (MVSEC's fisheye
+#: lenses need 2.9)
+MAX_CANVAS_AREA_RATIO = 16
 
 
 # ------------------------------------------------------------------------------- map text files

@@ -651,8 +651,9 @@ def _rectified_region(inp: _Inputs) -> tuple[np.ndarray | None, str]:
 
 def _depth_by_rectified_region(inp: _Inputs, metrics: dict, ks: list[int], key: str, align: bool) -> None:
     """``metrics["depth_by_rectified_region"]``: the depth errors apart at the raw pixels whose rectified point
-    lies inside the rectified image and at those beyond it (a fisheye's periphery: no events after the
-    rectification, the depth there the image border's), for a result solved on rectified events."""
+    lies inside the rectified image and at those beyond it (a fisheye's periphery: on the rectified image no
+    events there, the depth the border's; measured on a covering canvas, ``--rectify-canvas covering``), for
+    a result solved on rectified events."""
     inside, source = _rectified_region(inp)
     if inside is None:
         if source:

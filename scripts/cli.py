@@ -141,7 +141,7 @@ def _add_solve(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rectify-canvas", choices=("image", "covering"), default="image",
                    help="with --rectify: solve on the rectified image (default), or on a larger canvas that "
                         "holds every raw pixel's rectified point (a fisheye's periphery, whose events the "
-                        "image drops: better flow and depth there, the motion sometimes worse; slower)")
+                        "image drops: better flow and depth there, the motion sometimes worse; 1.3-2x slower)")
     p.add_argument("--smooth-velocity", type=float, default=None, metavar="SIGMA_S",
                    help="egomotion / stereo-egomotion: replace each ok window's linear velocity by the Gaussian-"
                         "weighted mean (sigma SIGMA_S seconds, e.g. 0.1) over the ok windows around it "
@@ -323,8 +323,9 @@ def _egomotion_solver(args, source):
                                      and calib.projection_matrix is not None else None, camera=cam,
                                      offset=offset, canvas_size=canvas)
             attrs["rectified_events"] = True
-            attrs["rectified_canvas"] = {"offset_px": list(offset), "size": list(canvas or mx.shape),
-                                         "kind": args.rectify_canvas}
+            if canvas is not None:  # (not for the image itself: --resume of earlier results still matches)
+                attrs["rectified_canvas"] = {"offset_px": list(offset), "size": list(canvas),
+                                             "kind": args.rectify_canvas}
     except (CameraError, CalibrationError) as exc:
         raise CliError(_calib_error(path, exc)) from exc
     if args.flicker_filter:  # on the raw events: flicker is a property of raw pixels

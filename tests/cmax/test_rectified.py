@@ -163,7 +163,7 @@ def test_a_canvas_larger_than_the_image_with_an_offset():
     for dx, dy in ((0.0, 0.0), (0.7, -0.4)):
         assert (qx + dx).min() >= 0.5 and (qy + dy).min() >= 0.5
         assert (qx + dx).max() <= wc - 1.5 and (qy + dy).max() <= hc - 1.5
-    assert ox >= 1 and oy >= 1 and ox + W <= wc and oy + H <= hc and (hc, wc) < (H + 12, W + 14)
+    assert (ox, oy) == (4, 5) and (hc, wc) == (21, 25)  # (the map reaches 2.8 px left, 3.75 px above)
     yy, xx = np.mgrid[0:hc, 0:wc].astype(np.float64)
     seen = {}
 
@@ -183,6 +183,7 @@ def test_a_canvas_larger_than_the_image_with_an_offset():
     out = wrap(ev, 0.0, 0.3, (H, W))
     assert seen["size"] == (hc, wc) and seen["events"].sensor_size == (hc, wc)
     np.testing.assert_allclose(seen["events"].x, qx[[0, 11, 5], [0, 15, 7]], rtol=1e-6)  # corner events kept
+    np.testing.assert_allclose(seen["events"].y, qy[[0, 11, 5], [0, 15, 7]], rtol=1e-6)
     assert out.flow_px_per_s.shape == (2, H, W) and out.inverse_depth.shape == (H, W)
     np.testing.assert_allclose(out.flow_px_per_s[0], (0.2 * qx - 1.0) / 1.4, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(out.flow_px_per_s[1], (0.1 * qy + 0.5) / 1.5, rtol=1e-5, atol=1e-6)

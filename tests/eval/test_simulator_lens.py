@@ -324,6 +324,38 @@ def test_rectify_hands_the_solved_camera_to_the_raw_grid(fisheye_files, camera, 
     np.testing.assert_array_equal(solver.map_x, maps.right_x if camera == "right" else maps.left_x)
 
 
+def test_a_covering_canvas_moves_both_cameras_principal_points(fisheye_files):
+    """``--rectify-canvas covering``: the left and the right rectified cameras (and the raw grid's) get the
+    canvas's size and their principal points move by its offset, so the disparity is unchanged."""
+    from cmax.mvsec import MvsecData
+    from eval.calibration import calibration_maps, covering_canvas
+    from scripts.cli import _egomotion_solver, build_parser
+
+    paths = fisheye_files["mvsec"]
+    args = build_parser().parse_args(["solve", str(paths["data"]), "--out", "unused.h5", "--method",
+                                      "stereo-egomotion", "--calib", str(paths["calib_dir"]), "--rectify",
+                                      "--rectify-canvas", "covering"])
+    with MvsecData(paths["data"], "left") as source:
+        solver, attrs = _egomotion_solver(args, source)
+    maps = calibration_maps(paths["camchain"])
+    (ox, oy), size = covering_canvas((maps.left_x, maps.left_y), (maps.right_x, maps.right_y))
+    assert attrs["rectified_canvas"] == {"offset_px": [ox, oy], "size": list(size), "kind": "covering"}
+    stereo = read_camchain(paths["camchain"])
+    left, right = solver.solver.left, solver.solver.right
+    for cam, cal in ((left, stereo.left), (right, stereo.right)):
+        P = np.asarray(cal.projection_matrix)
+        assert (cam.cx, cam.cy) == pytest.approx((P[0, 2] + ox, P[1, 2] + oy)) and cam.sensor_size == size
+        assert cam.fx == pytest.approx(P[0, 0])
+    assert right.baseline_m == pytest.approx(stereo.baseline_m)
+    assert solver.camera is left and solver.offset == (ox, oy) and solver.canvas_size == size
+    # the image canvas (the default) writes no canvas attribute: --resume of earlier results still matches
+    args = build_parser().parse_args(["solve", str(paths["data"]), "--out", "unused.h5", "--method", "rotation",
+                                      "--calib", str(paths["calib_dir"]), "--rectify"])
+    with MvsecData(paths["data"], "left") as source:
+        solver, attrs = _egomotion_solver(args, source)
+    assert "rectified_canvas" not in attrs and solver.camera.sensor_size == (130, 173)
+
+
 def test_depth_scored_apart_inside_and_beyond_the_rectified_image(fisheye_files, tmp_path, capsys):
     """A --rectify result's depth is also scored apart at the raw pixels whose rectified point lies inside the
     rectified image and at those beyond it: a prediction exact inside and 2 m off beyond scores 0 and 2."""
@@ -394,11 +426,10 @@ def test_a_covering_canvas_measures_the_periphery(fisheye_files, tmp_path, capsy
         assert rc == 0, err
         res = read_result(pred)
         assert res.flow_px_per_s.shape[-2:] == (130, 173) and res.extras["inverse_depth"].shape[-2:] == (130, 173)
-        canvas = res.attrs["rectified_canvas"]
-        assert canvas["kind"] == kind
         if kind == "image":
-            assert canvas["offset_px"] == [0, 0] and canvas["size"] == [130, 173]
+            assert "rectified_canvas" not in res.attrs
         else:  # the fisheye's periphery reaches tens of pixels beyond the half-scale image on every side
+            canvas = res.attrs["rectified_canvas"]
             assert min(canvas["offset_px"]) > 10 and canvas["size"][0] > 150 and canvas["size"][1] > 200
         rc, out, err = _cli(capsys, "evaluate", "--data", paths["data"], "--gt", paths["gt"], "--pred", pred,
                             "--dt", 4, "--out", tmp_path / f"ev_{kind}", "--no-progress", "--all-windows",
