@@ -195,3 +195,19 @@ def test_a_canvas_larger_than_the_image_with_an_offset():
     # the image itself (the default): events beyond it are dropped
     plain = rectify_events(ev, mx, my)
     assert len(plain) == 1 and plain.sensor_size == (H, W)
+
+
+def test_covering_canvas_refuses_a_lens_wider_than_it_can_hold():
+    from eval.calibration import MAX_CANVAS_AREA_RATIO, CalibrationError, covering_canvas
+
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float64)
+    wide = 5.0  # the raw periphery 5x as far out as the image: 25x its area
+    assert wide * wide > MAX_CANVAS_AREA_RATIO
+    with pytest.raises(CalibrationError, match="over 16 times the 12 x 16 image"):
+        covering_canvas((wide * (xx - 7.5) + 7.5, wide * (yy - 5.5) + 5.5))
+    with pytest.raises(CalibrationError, match="at least one"):
+        covering_canvas()
+    # NaN map entries (no rectified point) are left out
+    mx, my = xx.copy(), yy.copy()
+    mx[0, 0] = np.nan
+    assert covering_canvas((mx, my)) == ((1, 1), (H + 2, W + 2))
