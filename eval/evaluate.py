@@ -588,39 +588,53 @@ def _depth_times(inp: _Inputs):
     return dts, 0.5 * float(np.median(np.diff(dts))) if dts.size > 1 else float("inf"), raw
 
 
+def _frame_scores(frame, skipped: dict | None = None) -> dict:
+    """:func:`eval.metrics.depth_errors` of one ``(pred, gt, mask)`` frame at each threshold; a NaN/inf
+    prediction at a pixel scored only at 30 m leaves the frame's 10 m figure (counted in ``skipped``)."""
+    scores = {}
+    for c in _DEPTH_THRESHOLDS:
+        try:
+            scores.update(depth_errors(*frame, (c,)))
+        except MetricsError:
+            if skipped is not None:
+                name = f"nonfinite_prediction_{int(c)}m"
+                skipped[name] = skipped.get(name, 0) + 1
+    return scores
+
+
 def _evaluate_depth(inp: _Inputs, ks: list[int], key: str, align: bool = False,
-                    region: np.ndarray | None = None) -> dict | None:
+                    regions: dict | None = None) -> dict | None:
     """The depth errors of windows ``ks`` (``{"depth": {threshold: error}, "details": ...}``); ``align``: of
     the per-window median-scaled prediction (:func:`_depth_frame`), under ``"depth_scale_aligned"``;
-    ``region``: (H, W) bool, only its pixels scored (the median scale still that of the whole frame)."""
+    ``regions``: ``{name: (H, W) bool}``, each also scored over its pixels alone, on the same frames (the
+    median scale still that of the whole frame), under ``"regions"`` (``{name: {threshold: error}}``, None
+    where no frame was scored)."""
     times = _depth_times(inp)
     if times is None:
         return None
+    regions = regions or {}
     per_frame, skipped = [], {}
+    per_region = {name: [] for name in regions}
     for k in ks:
         frame = _depth_frame(inp, k, key, *times, align)
         if frame is None:
             skipped["no_gt_depth_or_events"] = skipped.get("no_gt_depth_or_events", 0) + 1
             continue
-        if region is not None:
-            frame = (frame[0], frame[1], frame[2] & region)
-        # per threshold: a NaN/inf prediction at a pixel scored only at 30 m leaves the frame's 10 m figure
-        scores = {}
-        for c in _DEPTH_THRESHOLDS:
-            try:
-                scores.update(depth_errors(*frame, (c,)))
-            except MetricsError:
-                name = f"nonfinite_prediction_{int(c)}m"
-                skipped[name] = skipped.get(name, 0) + 1
-        per_frame.append(scores)
+        per_frame.append(_frame_scores(frame, skipped))
+        for name, region in regions.items():
+            per_region[name].append(_frame_scores((frame[0], frame[1], frame[2] & region)))
     gt_key = "depth_image_raw" if times[2] else "depth_image_rect"
     scale = {"scale": "per-window median of GT / prediction (a relative depth)"} if align else {}
+    by_region = {name: ({str(int(c)): v["error_m"] for c, v in aggregate_depth_errors(rows).items()}
+                        if any(rows) else None) for name, rows in per_region.items()}
     if not any(per_frame):
-        return {"details": {"source_key": key, "gt_key": gt_key, **scale, "n_frames": 0, "skipped": skipped}}
+        return {"details": {"source_key": key, "gt_key": gt_key, **scale, "n_frames": 0, "skipped": skipped},
+                "regions": by_region}
     agg = aggregate_depth_errors(per_frame)
     return {"depth_scale_aligned" if align else "depth": {str(int(c)): v["error_m"] for c, v in agg.items()},
             "details": {"source_key": key, "gt_key": gt_key, **scale,
-                        "per_threshold": {str(int(c)): v for c, v in agg.items()}, "skipped": skipped}}
+                        "per_threshold": {str(int(c)): v for c, v in agg.items()}, "skipped": skipped},
+            "regions": by_region}
 
 
 def _rectified_region(inp: _Inputs) -> tuple[np.ndarray | None, str]:
@@ -647,25 +661,6 @@ def _rectified_region(inp: _Inputs) -> tuple[np.ndarray | None, str]:
     with np.errstate(invalid="ignore"):
         inside = (mx >= -0.5) & (mx <= w - 0.5) & (my >= -0.5) & (my <= h - 0.5)
     return inside, str(named)
-
-
-def _depth_by_rectified_region(inp: _Inputs, metrics: dict, ks: list[int], key: str, align: bool) -> None:
-    """``metrics["depth_by_rectified_region"]``: the depth errors apart at the raw pixels whose rectified point
-    lies inside the rectified image and at those beyond it (a fisheye's periphery: on the rectified image no
-    events there, the depth the border's; measured on a covering canvas, ``--rectify-canvas covering``), for
-    a result solved on rectified events."""
-    inside, source = _rectified_region(inp)
-    if inside is None:
-        if source:
-            metrics.setdefault("notes", []).append(source)
-        return
-    name = "depth_scale_aligned" if align else "depth"
-    parts = {}
-    for part, region in (("inside", inside), ("beyond", ~inside)):
-        d = _evaluate_depth(inp, ks, key, align, region)
-        parts[part] = None if d is None else d.get(name)
-    metrics["depth_by_rectified_region"] = {
-        **parts, "scores": name, "beyond_fraction_of_raw_pixels": float(np.mean(~inside)), "calibration": source}
 
 
 def _depth_figures(inp: _Inputs, ks: list[int], key: str, out_dir: Path, count: int, sequence: str,
@@ -828,13 +823,23 @@ def _evaluate_extras_and_draw(inp: _Inputs, metrics: dict, records: list, by_k: 
         depth_ks = sorted(eligible + depth_only)
         # the monocular solver's inverse depth has no metric scale: scored median-scaled, apart
         align = depth_key == "inverse_depth" and not inverse_depth_is_metric(inp.pred.attrs)
-        d = _evaluate_depth(inp, depth_ks, depth_key, align)
+        # a result solved on rectified events: its depth also scored apart at the raw pixels whose rectified
+        # point lies inside the rectified image and at those beyond it (a fisheye's periphery: on the
+        # rectified image no events there, the depth the border's; measured on a covering canvas)
+        inside, source = _rectified_region(inp)
+        d = _evaluate_depth(inp, depth_ks, depth_key, align,
+                            None if inside is None else {"inside": inside, "beyond": ~inside})
         if d is not None:
             for name in ("depth", "depth_scale_aligned"):
                 if name in d:
                     metrics[name] = d[name]
             metrics["depth_details"] = {**d["details"], "n_depth_only_windows": len(depth_only)}
-            _depth_by_rectified_region(inp, metrics, depth_ks, depth_key, align)
+            if inside is not None:
+                metrics["depth_by_rectified_region"] = {
+                    **d["regions"], "scores": "depth_scale_aligned" if align else "depth",
+                    "beyond_fraction_of_raw_pixels": float(np.mean(~inside)), "calibration": source}
+            elif source:
+                metrics.setdefault("notes", []).append(source)
             if figures > 0:
                 fig_paths += _depth_figures(inp, depth_ks, depth_key, stage, figures, sequence, method,
                                             align)
