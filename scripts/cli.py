@@ -712,7 +712,9 @@ def _run_evaluate(args) -> int:
         print("  depth error: " + ", ".join(f"{c} m: {_fmt(v, 3)} m" for c, v in m["depth"].items()))
     if "depth_scale_aligned" in m:
         print("  depth error, median-scaled (a relative depth): "
-              + ", ".join(f"{c} m: {_fmt(v, 3)} m" for c, v in m["depth_scale_aligned"].items()))
+              + ", ".join(f"{c} m: {_fmt(v, 3)} m" for c, v in m["depth_scale_aligned"].items())
+              + (f" ({d['n_capped_pixels']} scored pixels capped at {d['cap_m']:g} m)"
+                 if (d := m.get("depth_details", {})).get("n_capped_pixels") else ""))
     split = m.get("depth_by_rectified_region")
     if split:
         part = {k: ", ".join(f"{c} m: {_fmt(v, 3)}" for c, v in (split[k] or {}).items()) or "-"

@@ -13,7 +13,13 @@ from scipy.spatial.transform import Rotation
 import eval.evaluate as ev_mod
 from cmax.mvsec import MvsecData, write_mvsec_data
 from cmax.result_file import RELATIVE_INVERSE_DEPTH_UNIT, SolveResult, write_result
-from eval.evaluate import EvaluationError, evaluate_flow, match_frame_windows, sequence_name_from_path
+from eval.evaluate import (
+    ALIGNED_DEPTH_CAP_M,
+    EvaluationError,
+    evaluate_flow,
+    match_frame_windows,
+    sequence_name_from_path,
+)
 from eval.metrics import arpe_deg, pose_at, relative_pose
 from eval.mvsec_gt import MvsecGT, write_mvsec_gt
 from eval.protocols import EvaluatedSection, FlowProtocol, get_protocol
@@ -528,6 +534,32 @@ def test_relative_inverse_depth_is_scored_median_scaled_apart(seq, tmp_path):
                        attrs={"method": "toy", "inverse_depth_unit": "1/m"}, extras={"inverse_depth": pattern})
     m2 = run(seq, metric, tmp_path / "metric")
     assert "depth_scale_aligned" not in m2 and m2["depth"]["10"] > errors[0]
+
+
+def test_relative_inverse_depth_at_its_bound_is_scored_at_the_cap(seq, tmp_path):
+    """A patch at the monocular solver's bound (inverse depth 0: no parallax) is scored at the range's cap
+    once median-scaled, whether it holds an exact zero or 4e-8: neither decides nor leaves the frame."""
+    k = 16
+    rel = {"method": "toy", "inverse_depth_unit": RELATIVE_INVERSE_DEPTH_UNIT}
+    scores = []
+    for value in (0.0, 4e-8):
+        inv = np.full((k, H, W), 0.25, np.float32)
+        inv[:, :, : W // 4] = value
+        p = make_pred(tmp_path / f"b{value}.h5", seq["data"], 1, lambda k, t0, t1: V, attrs=rel,
+                      extras={"inverse_depth": inv})
+        scores.append(run(seq, p, tmp_path / f"b{value}"))
+    for m in scores:
+        assert m["depth_details"]["cap_m"] == ALIGNED_DEPTH_CAP_M == 30.0
+        assert m["depth_details"]["skipped"] == {}
+    # the rest is exact once scaled (5 m GT); the capped quarter is 25 m off
+    e0, e1 = (m["depth_scale_aligned"]["10"] for m in scores)
+    assert e0 == pytest.approx(e1, rel=1e-12) and 2.0 < e0 < 25.0
+    n0, n1 = (m["depth_details"]["n_capped_pixels"] for m in scores)
+    assert n0 == n1 > 0
+    # a prediction without such patches caps nothing
+    flat = make_pred(tmp_path / "flat.h5", seq["data"], 1, lambda k, t0, t1: V, attrs=rel,
+                     extras={"inverse_depth": np.full((k, H, W), 0.25, np.float32)})
+    assert run(seq, flat, tmp_path / "flat")["depth_details"]["n_capped_pixels"] == 0
 
 
 def test_depth_is_scored_on_the_raw_grid_when_the_gt_has_it(tmp_path):
