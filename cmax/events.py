@@ -335,6 +335,14 @@ def load_npz(path: str | Path, sensor_size: tuple[int, int] | None = None, *,
     if not path.exists():
         raise EventsError(f"{path}: no such file")
     try:
+        with open(path, "rb") as fh:
+            head = fh.read(4)
+    except OSError as exc:
+        raise EventsError(f"{path}: cannot read ({exc})") from exc
+    if head[:2] != b"PK":  # every .npz is a zip archive; np.load would try anything else as a pickle
+        raise EventsError(f"{path}: not an .npz file (a zip archive of the arrays t, x, y, p); "
+                          + ("it is empty" if not head else f"it starts with {head!r}"))
+    try:
         with np.load(path, allow_pickle=False) as data:
             missing = [k for k in "txyp" if k not in data.files]
             if missing:

@@ -58,19 +58,42 @@ def _group_key(camera: str, name: str) -> str:
     return f"davis/{camera}/{name}"
 
 
-def _kind_hint(f: h5py.File) -> str:
-    """What a file that is not MVSEC event data looks like instead (for the error), or ``""``."""
+def hdf5_kind(f: h5py.File) -> str | None:
+    """What an open HDF5 file holds, for error messages: ``"cmax:<format>"`` (a cmax output, by its
+    ``format`` attribute), ``"mvsec_data"`` (a camera group with ``events``), ``"mvsec_gt"`` (ground-truth
+    keys and no events), or None."""
     fmt = f.attrs.get("format")
     if isinstance(fmt, bytes):
         fmt = fmt.decode(errors="replace")
     if isinstance(fmt, str) and fmt:
-        return f"; the file is a {fmt!r} file (a cmax output), not MVSEC event data (*_data.hdf5)"
+        return f"cmax:{fmt}"
     davis = f.get("davis")
     if isinstance(davis, h5py.Group):
         keys = {k for c in davis.values() if isinstance(c, h5py.Group) for k in c.keys()}
-        if keys & {"depth_image_rect", "depth_image_raw", "flow_dist", "pose", "odometry"} and "events" not in keys:
-            return "; it looks like an MVSEC ground-truth file (*_gt.hdf5): the events are in the *_data.hdf5 file"
-    return ""
+        if "events" in keys:
+            return "mvsec_data"
+        if keys & {"depth_image_rect", "depth_image_raw", "flow_dist", "pose", "odometry"}:
+            return "mvsec_gt"
+    return None
+
+
+def kind_hint(f: h5py.File, expected: str) -> str:
+    """``"; the file is X, not <expected>"`` where :func:`hdf5_kind` knows the file to be something else,
+    else ``""`` (``expected``: ``"mvsec_data"``, ``"mvsec_gt"`` or ``"cmax:<format>"``)."""
+    names = {"mvsec_data": "MVSEC event data (*_data.hdf5)", "mvsec_gt": "an MVSEC ground-truth file (*_gt.hdf5)"}
+    kind = hdf5_kind(f)
+    if kind is None or kind == expected:
+        return ""
+    what = names.get(kind) or f"a {kind[5:]!r} file (a cmax output)"
+    wanted = names.get(expected) or f"a {expected[5:]!r} file"
+    return f"; the file is {what}, not {wanted}"
+
+
+def _kind_hint(f: h5py.File) -> str:
+    """What a file that is not MVSEC event data looks like instead (for the error), or ``""``."""
+    if hdf5_kind(f) == "mvsec_gt":
+        return "; it looks like an MVSEC ground-truth file (*_gt.hdf5): the events are in the *_data.hdf5 file"
+    return kind_hint(f, "mvsec_data")
 
 
 class MvsecData:

@@ -43,6 +43,7 @@ import h5py
 import numpy as np
 
 from .atomic import DISK_FULL, commit_temp, discard_temp, make_temp, require_free, sweep_once
+from .mvsec import kind_hint
 
 __all__ = [
     "FORMAT_NAME",
@@ -365,7 +366,8 @@ def read_result(path: str | os.PathLike, load_flow: bool = True, extras=None) ->
         with f:
             missing = [key for key in REQUIRED_KEYS if not isinstance(f.get(key), h5py.Dataset)]
             if missing:
-                raise ResultFileError(f"{path}: missing key(s) {missing} (has {sorted(f.keys())})")
+                raise ResultFileError(f"{path}: missing key(s) {missing} (has {sorted(f.keys())})"
+                                      f"{kind_hint(f, 'cmax:' + FORMAT_NAME)}")
             k = int(f["t0_s"].shape[0]) if f["t0_s"].ndim == 1 else -1
             if k < 0:
                 raise ResultFileError(f"{path}: t0_s must be 1-D, got shape {f['t0_s'].shape}")
@@ -501,7 +503,9 @@ def summarize(result: SolveResult) -> dict:
     the flagged windows (``error`` and ``invalid_events`` grouped without their messages),
     ``mean_loss_reduction`` = mean over ok windows with ``loss_before > 0`` of ``1 - loss_after /
     loss_before`` (NaN if none), ``mean_seconds`` per ok window (NaN if none), ``first_messages``
-    {kind: (window index, status)}: the first window of each kind whose status carries a message.
+    {kind: (window index, status)}: the first window of each kind whose status carries a message,
+    ``unchanged`` the ok windows whose ``loss_after`` equals their ``loss_before`` (the patch-flow solver
+    returns zero flow, status ``ok``, where no motion explains the events better).
     """
     ok = result.ok
     counts: dict = {}
@@ -518,4 +522,4 @@ def summarize(result: SolveResult) -> dict:
     seconds = float(np.mean(result.seconds[ok])) if ok.any() else float("nan")
     return {"windows": len(result), "ok": int(ok.sum()), "flagged": int((~ok).sum()),
             "status_counts": counts, "mean_loss_reduction": reduction, "mean_seconds": seconds,
-            "first_messages": first}
+            "first_messages": first, "unchanged": int(np.sum(ok & (result.loss_after == result.loss_before)))}

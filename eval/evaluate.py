@@ -41,9 +41,11 @@ Output, in ``out_dir`` (written atomically; nothing half-written):
      "protocol": FlowProtocol.to_dict(), "outdoor": bool, "section": {...} | null,
      "files": {"data", "gt", "pred"}, "pred_attrs": {...},
      "sequence_metrics": {"aee", "outlier_pct", "n_windows", "n_empty", "n_pixels",
-                          "n_windows_total", "status_counts"},      # absent if no window was scored
+                          "n_windows_total", "status_counts",
+                          "zero_flow_aee", "zero_flow_outlier_pct"},  # absent if no window was scored;
+                                               # zero_flow_*: zero flow's scores on the same pixels
      "windows": [{"k", "frame", "t0_s", "t1_s", "status", "aee", "outlier_pct", "n_pixels",
-                  "n_events"}, ...],                                # NaN written as null
+                  "n_events", "zero_flow_aee", "zero_flow_outlier_pct"}, ...],  # NaN written as null
      "egomotion": {"arpe_deg", "arre_rad", "arre_norm", "n_windows",    # when the result has velocities
                    "arpe_n_windows"},            # only where fewer windows have a translation to score
      "depth": {"10": m, "20": m, "30": m}, "depth_details": {...},      # when the result has metric depth
@@ -476,7 +478,9 @@ def _evaluate_window(inp: _Inputs, k: int, protocol: FlowProtocol, outdoor: bool
     except MetricsError as exc:
         rec["status"] = f"pred_nonfinite: {_one_line(exc)}"
         return rec
-    rec.update(aee=res["aee"], outlier_pct=res["outlier_pct"], n_pixels=int(res["n_pixels"]))
+    zero = flow_error(np.zeros_like(gt_px), gt_px, count, protocol, outdoor, gt_valid)  # the reference
+    rec.update(aee=res["aee"], outlier_pct=res["outlier_pct"], n_pixels=int(res["n_pixels"]),
+               zero_flow_aee=zero["aee"], zero_flow_outlier_pct=zero["outlier_pct"])
     if res["n_pixels"] == 0:
         rec["status"] = "no_pixels"
     return rec
@@ -492,9 +496,13 @@ def _aggregate(records: list[dict]) -> dict | None:
         return None
     aee = [float(r["aee"]) for r in used]
     out = [float(r["outlier_pct"]) for r in used]
-    return {"aee": float(np.mean(aee)), "outlier_pct": float(np.mean(out)), "n_windows": len(used),
-            "n_empty": len(records) - len(used), "n_pixels": int(sum(r["n_pixels"] for r in used)),
-            "n_windows_total": len(records), "status_counts": counts}
+    agg = {"aee": float(np.mean(aee)), "outlier_pct": float(np.mean(out)), "n_windows": len(used),
+           "n_empty": len(records) - len(used), "n_pixels": int(sum(r["n_pixels"] for r in used)),
+           "n_windows_total": len(records), "status_counts": counts}
+    if all(r.get("zero_flow_aee") is not None for r in used):  # (windows cached by an earlier version lack it)
+        agg["zero_flow_aee"] = float(np.mean([r["zero_flow_aee"] for r in used]))
+        agg["zero_flow_outlier_pct"] = float(np.mean([r["zero_flow_outlier_pct"] for r in used]))
+    return agg
 
 
 # ------------------------------------------------------------------------------------------ cache

@@ -28,6 +28,7 @@ import h5py
 import numpy as np
 
 from cmax.atomic import atomic_path
+from cmax.mvsec import kind_hint
 
 __all__ = [
     "GT_PREFIX",
@@ -165,15 +166,16 @@ class MvsecGT:
         except OSError as exc:
             raise MvsecGTError(f"{self.path}: not a readable HDF5 file ({exc})") from exc
         if GT_PREFIX not in self._file:
+            hint = kind_hint(self._file, "mvsec_gt") or "; not an MVSEC ground-truth file"
             self._file.close()
-            raise MvsecGTError(f"{self.path}: missing group {GT_PREFIX!r} (not an MVSEC ground-truth file)")
+            raise MvsecGTError(f"{self.path}: missing group {GT_PREFIX!r}{hint}")
         self._group = self._file[GT_PREFIX]
         self._cache: dict[str, np.ndarray] = {}
 
     # -- helpers
     def _dataset(self, key: str):
         if key not in self._group:
-            raise MvsecGTError(f"{self.path}: missing key {GT_PREFIX}/{key}")
+            raise MvsecGTError(f"{self.path}: missing key {GT_PREFIX}/{key}{kind_hint(self._file, 'mvsec_gt')}")
         return self._group[key]
 
     def has(self, key: str) -> bool:

@@ -378,6 +378,28 @@ def _checkpoint_globals() -> list:
             np.ndarray, np.dtype, type(np.dtype(np.uint32)), torch.torch_version.TorchVersion]
 
 
+def _check_checkpoint_signature(path: Path) -> None:
+    """Refuse a file that cannot be a torch checkpoint by its first bytes (torch.save writes a zip archive;
+    its legacy format, a pickle), naming what it is where that is known: the unpickler's own error for
+    such a file names nothing (an HDF5 file read as one gave ``KeyError: 544502645``)."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(8)
+    except OSError as exc:
+        raise CheckpointError(f"{path}: cannot read ({exc})") from exc
+    if head[:2] == b"PK" or head[:1] == b"\x80":
+        return
+    if not head:
+        what = "an empty file"
+    elif head.startswith(b"\x89HDF"):
+        what = "an HDF5 file (a result file or MVSEC data?)"
+    elif head.startswith(b"\x93NUMPY"):
+        what = "a numpy .npy file"
+    else:
+        what = f"a file starting with {head!r}"
+    raise CheckpointError(f"{path}: not a torch checkpoint (torch.save's zip archive); it is {what}")
+
+
 def load_checkpoint(path: str | os.PathLike, expected_format: str = CHECKPOINT_FORMAT) -> dict:
     """Read a checkpoint written by :func:`train` (or, with its ``expected_format``, by
     :func:`learned.train_egodepth.train_egodepth`) on CPU. Raises :class:`CheckpointError` for a file
@@ -387,6 +409,7 @@ def load_checkpoint(path: str | os.PathLike, expected_format: str = CHECKPOINT_F
         hint = (f" (a folder: its run's checkpoint is {path / CHECKPOINT_NAME})"
                 if path.is_dir() and (path / CHECKPOINT_NAME).is_file() else "")
         raise CheckpointError(f"{path}: no such checkpoint{hint}")
+    _check_checkpoint_signature(path)
     try:
         # weights_only: a checkpoint from elsewhere cannot run code as it loads (a plain pickle can); the few
         # classes a training checkpoint holds beside tensors (numpy's RNG state, torch's version string) allowed

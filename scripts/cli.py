@@ -405,6 +405,13 @@ def _check_solve_args(args) -> None:
     if Path(args.out).resolve() == Path(args.events).resolve():
         raise CliError("--out must not be the input file")
     _out_file(args.out)
+    if not (args.resume or args.overwrite):  # (before the calibration and the stereo clock check are read)
+        if Path(args.out).exists():
+            raise CliError(f"{args.out} exists; use resume to reuse it or overwrite to replace it "
+                           "(`cmax solve --resume` / `--overwrite`)")
+        if parts_dir_for(args.out).exists():
+            raise CliError(f"{parts_dir_for(args.out)} holds parts of an unfinished run; use resume to continue "
+                           "it or overwrite to start again (`cmax solve --resume` / `--overwrite`)")
     if args.method == "patch" and args.calib is not None:
         raise CliError("--calib applies to the egomotion methods (--method rotation|egomotion|stereo-egomotion)")
     if args.rigid_init is not None and args.method not in ("egomotion", "stereo-egomotion"):
@@ -605,7 +612,9 @@ def _run_solve(args) -> int:
     flagged = ", ".join(f"{k}: {v}" for k, v in sorted(s["status_counts"].items()))
     print(f"cmax solve: {s['windows']} windows ({report.computed} solved now, {report.reused} reused) "
           f"in {report.wall_seconds:.1f} s -> {report.path}")
-    print(f"  ok {s['ok']}, flagged {s['flagged']}" + (f" ({flagged})" if flagged else ""))
+    print(f"  ok {s['ok']}" + (f" ({s['unchanged']} with zero flow: no motion explains their events better)"
+                               if s["unchanged"] else "")
+          + f", flagged {s['flagged']}" + (f" ({flagged})" if flagged else ""))
     for kind, (k, status) in s["first_messages"].items():
         print(f"  first {kind} (window {k}): {status}")
     reduction = s["mean_loss_reduction"]
@@ -690,7 +699,9 @@ def _run_evaluate(args) -> int:
         counts = {k: v for k, v in s["status_counts"].items() if k != "ok"}
         flagged = ", ".join(f"{k}: {v}" for k, v in sorted(counts.items()))
         print(f"{head}: AEE {s['aee']:.3f} px, {s['outlier_pct']:.2f} % outliers over {s['n_windows']} of "
-              f"{s['n_windows_total']} windows" + (f" (flagged: {flagged})" if flagged else ""))
+              f"{s['n_windows_total']} windows" + (f" (flagged: {flagged})" if flagged else "")
+              + (f"; zero flow there: {s['zero_flow_aee']:.3f} px, {s['zero_flow_outlier_pct']:.2f} %"
+                 if "zero_flow_aee" in s else ""))
     else:
         counts = m["flow_not_evaluated"]["status_counts"]
         print(f"{head}: no window could be scored ("
@@ -721,7 +732,8 @@ def _run_evaluate(args) -> int:
                 for k in ("inside", "beyond")}
         print(f"  depth error inside the rectified image: {part['inside']}; beyond it "
               f"({100 * split['beyond_fraction_of_raw_pixels']:.0f} % of the raw pixels): {part['beyond']}")
-    print(f"  -> {m['path']}" + (f" (+ {len(m['figures'])} figures)" if m["figures"] else ""))
+    n_fig = len(m["figures"])
+    print(f"  -> {m['path']}" + (f" (+ {n_fig} figure{'s' if n_fig != 1 else ''})" if n_fig else ""))
     return rc
 
 
@@ -786,7 +798,16 @@ def _out_file(path, option: str = "--out", example: str = "result.h5") -> None:
         return
     if Path(path).is_dir():
         raise CliError(f"{option} {path} is a folder; name the file to write (e.g. {Path(path) / example})")
+    suffix = Path(path).suffix.lower()
+    if example.endswith(".h5") and suffix in _NOT_HDF5_SUFFIXES:
+        raise CliError(f"{option} {path}: a result file is HDF5; name it .h5 or .hdf5 (e.g. {example}), "
+                       f"not {suffix}")
     _no_file_above(path, option)
+
+
+#: Suffixes of other formats, refused for a result file (HDF5) so that no file gets a name that misleads
+_NOT_HDF5_SUFFIXES = frozenset({".npz", ".npy", ".json", ".csv", ".txt", ".png", ".pt", ".md", ".tex", ".yaml",
+                                ".toml"})
 
 
 def _out_folder(path, option: str = "--out") -> None:
@@ -1151,7 +1172,8 @@ def _run_baseline(args) -> int:
 
 def _add_demo(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="demo_out", metavar="DIR", help="output folder (default demo_out)")
-    p.add_argument("--quick", action="store_true", help="shorter simulated sequences (about 2 minutes)")
+    p.add_argument("--quick", action="store_true", help="shorter simulated sequences (about 2 minutes; a fresh "
+                   "checkout's first run also compiles the numba kernels, several minutes)")
     p.add_argument("--mvsec", default=None, metavar="DIR",
                    help="a real MVSEC folder (outdoor_day1, indoor_flying1-3: <seq>_data.hdf5, <seq>_gt.hdf5, "
                         "<scene>_calib/) instead of the simulated default")
@@ -1332,6 +1354,18 @@ def _format_warning(message, category, filename, lineno, line=None) -> str:
     return f"cmax: warning: {' '.join(str(message).split())}\n"
 
 
+def _progress_wanted() -> bool:
+    """Progress bars by default only where stderr is a terminal; ``CMAX_PROGRESS=1`` keeps them elsewhere
+    (``0``: never)."""
+    forced = os.environ.get("CMAX_PROGRESS", "").strip()
+    if forced in ("0", "1"):
+        return forced == "1"
+    try:
+        return sys.stderr.isatty()
+    except (AttributeError, ValueError):  # a replaced or closed stream
+        return False
+
+
 def main(argv: list[str] | None = None, *, nested: bool = False) -> int:
     """Run ``cmax`` with ``argv`` (default ``sys.argv[1:]``); returns the exit status. ``nested``: run as a
     step of another command (``cmax demo``), which says itself what an interrupt leaves: KeyboardInterrupt
@@ -1341,6 +1375,8 @@ def main(argv: list[str] | None = None, *, nested: bool = False) -> int:
     if getattr(args, "run", None) is None:
         parser.print_help(sys.stderr)
         return 2
+    if getattr(args, "no_progress", True) is False and not _progress_wanted():
+        args.no_progress = True  # stderr is a log file or a pipe: the bars' carriage-return frames would fill it
     default_format = warnings.formatwarning
     warnings.formatwarning = _format_warning
     try:

@@ -357,5 +357,6 @@ def format_info(facts: dict) -> list[str]:
         return [f"{path}: an unfinished evaluation: {facts['windows_done']} windows done; run cmax evaluate again "
                 "with --resume to finish it"]
     if kind == "sequences":
-        return [f"{path}: a folder of {len(facts['sequences'])} sequences: {', '.join(facts['sequences'])}"]
+        n = len(facts["sequences"])
+        return [f"{path}: a folder of {n} sequence{'s' if n != 1 else ''}: {', '.join(facts['sequences'])}"]
     raise InfoError(f"{path}: unknown kind {kind!r}")

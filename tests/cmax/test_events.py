@@ -333,8 +333,17 @@ def test_npz_truncated_and_corrupt(tmp_path):
         E.load_npz(truncated)
     garbage = tmp_path / "garbage.npz"
     garbage.write_bytes(bytes(np.random.default_rng(0).integers(0, 256, 500, dtype=np.uint8)))
-    with pytest.raises(EventsError, match=r"garbage\.npz: cannot read as \.npz"):
+    with pytest.raises(EventsError, match=r"garbage\.npz: not an \.npz file .* it starts with b"):
         E.load_npz(garbage)
+    # a text file renamed .npz is not offered to the pickle loader, nor is an empty file
+    text = tmp_path / "text.npz"
+    text.write_text("t,x,y,p\n1,2,3,1\n")
+    with pytest.raises(EventsError, match=r"text\.npz: not an \.npz file .*starts with b't,x,'") as info:
+        E.load_npz(text)
+    assert "pickle" not in str(info.value)
+    (tmp_path / "empty.npz").write_bytes(b"")
+    with pytest.raises(EventsError, match=r"empty\.npz: not an \.npz file .* it is empty"):
+        E.load_npz(tmp_path / "empty.npz")
     with pytest.raises(EventsError, match="no such file"):
         E.load_npz(tmp_path / "absent.npz")
 

@@ -237,8 +237,15 @@ def test_missing_key_is_named(tmp_path):
     path = write_result(tmp_path / "r.h5", _result())
     with h5py.File(path, "a") as f:
         del f["loss_after"]
-    with pytest.raises(ResultFileError, match=r"missing key\(s\) \['loss_after'\]"):
+    with pytest.raises(ResultFileError, match=r"missing key\(s\) \['loss_after'\]") as info:
         read_result(path)
+    assert "the file is" not in str(info.value)  # a result file, damaged: no other kind named
+    # MVSEC event data given as a result: the error says what it is
+    data = tmp_path / "seq_data.hdf5"
+    with h5py.File(data, "w") as f:
+        f["davis/left/events"] = np.zeros((3, 4))
+    with pytest.raises(ResultFileError, match=r"the file is MVSEC event data \(\*_data\.hdf5\), not a 'cmax-result'"):
+        read_result(data)
 
 
 def test_inconsistent_number_of_windows_is_named(tmp_path):
@@ -280,6 +287,11 @@ def test_summarize_hand_computed():
     assert s["status_counts"] == {"too_few_events": 1, "error": 1}
     assert s["mean_loss_reduction"] == pytest.approx(expected, rel=1e-12)
     assert s["mean_seconds"] == pytest.approx((r.seconds[0] + r.seconds[2]) / 2, rel=1e-12)
+    assert s["unchanged"] == 0
+    # an ok window returned as zero flow keeps its loss: counted apart (a flagged one is not)
+    r.loss_after[2] = r.loss_before[2]
+    r.loss_after[1] = r.loss_before[1]
+    assert summarize(r)["unchanged"] == 1
 
 
 def test_empty_result_round_trip(tmp_path):

@@ -128,6 +128,11 @@ def test_exact_prediction_dt1_scaled_gt(seq, tmp_path):
         assert r["n_pixels"] == count_pixels(seq["events"], r["t0_s"], r["t1_s"])
     assert m["sequence_metrics"]["aee"] < 1e-4 and m["sequence_metrics"]["outlier_pct"] == 0.0
     assert m["sequence_metrics"]["n_windows"] == 16
+    # zero flow's scores on the same pixels, the reference: |V| times the window's length, everywhere
+    zero = [float(np.hypot(*V)) * (r["t1_s"] - r["t0_s"]) for r in wins]
+    assert [r["zero_flow_aee"] for r in wins] == pytest.approx(zero, rel=1e-4)
+    assert m["sequence_metrics"]["zero_flow_aee"] == pytest.approx(np.mean(zero), rel=1e-4)
+    assert m["sequence_metrics"]["zero_flow_outlier_pct"] == 100.0 * np.mean(np.array(zero) > 3.0)
     assert m["method"] == "toy" and m["sequence"] == "seq" and m["dt"] == 1
     assert m["protocol"] == get_protocol("standard").to_dict()
 

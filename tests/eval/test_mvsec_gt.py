@@ -77,8 +77,19 @@ def test_reader_rejects_other_files(tmp_path):
         MvsecGT(tmp_path / "text.hdf5")
     with h5py.File(tmp_path / "other.hdf5", "w") as f:
         f["x"] = 1
-    with pytest.raises(MvsecGTError, match="missing group 'davis/left'"):
+    with pytest.raises(MvsecGTError, match="missing group 'davis/left'; not an MVSEC ground-truth file"):
         MvsecGT(tmp_path / "other.hdf5")
+    # an MVSEC event-data file, or a cmax output, given as GT: the error says what it is
+    with h5py.File(tmp_path / "seq_data.hdf5", "w") as f:
+        f["davis/left/events"] = np.zeros((3, 4))
+    with MvsecGT(tmp_path / "seq_data.hdf5") as gt:
+        with pytest.raises(MvsecGTError, match=r"flow_dist_ts; the file is MVSEC event data \(\*_data\.hdf5\), "
+                                               r"not an MVSEC ground-truth file"):
+            _ = gt.flow_dist_ts
+    with h5py.File(tmp_path / "pred.h5", "w") as f:
+        f.attrs["format"] = "cmax-result"
+    with pytest.raises(MvsecGTError, match=r"the file is a 'cmax-result' file \(a cmax output\), not an MVSEC gr"):
+        MvsecGT(tmp_path / "pred.h5")
 
 
 def test_reader_flags_mismatched_resolution_and_ts_length(tmp_path):

@@ -79,7 +79,7 @@ def test_bad_checkpoints_and_arguments(setup, tmp_path):
     paths, ckpt_path = setup
     junk = tmp_path / "junk.pt"
     junk.write_bytes(b"\x00" * 10)
-    with pytest.raises(CheckpointError, match="cannot read"):
+    with pytest.raises(CheckpointError, match="junk.pt: not a torch checkpoint"):
         predict(junk, paths["data"], 1, tmp_path / "p.h5", progress=False)
     ckpt = load_checkpoint(ckpt_path)
     ckpt["arch"] = {**ckpt["arch"], "base_channels": 32}

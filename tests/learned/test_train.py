@@ -253,9 +253,13 @@ def test_resume_without_checkpoint_and_bad_files(sim_file, tmp_path):
         train(CFG, sim_file, tmp_path / "empty", resume=True, progress=False)
     junk = tmp_path / "junk.pt"
     junk.write_bytes(b"not a checkpoint")
-    with pytest.raises(CheckpointError, match="cannot read"):
+    with pytest.raises(CheckpointError, match="junk.pt: not a torch checkpoint .*starting with b'not a ch"):
         load_checkpoint(junk)
     torch.save({"weights": 1}, tmp_path / "other.pt")
+    cut = tmp_path / "cut.pt"  # a zip archive, cut short: torch's own error, named
+    cut.write_bytes((tmp_path / "other.pt").read_bytes()[:200])
+    with pytest.raises(CheckpointError, match="cut.pt: cannot read as a torch checkpoint"):
+        load_checkpoint(cut)
     with pytest.raises(CheckpointError, match="not a cmax flow-network checkpoint"):
         load_checkpoint(tmp_path / "other.pt")
     with pytest.raises(ValueError, match="fewer than one batch"):

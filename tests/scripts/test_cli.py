@@ -204,6 +204,19 @@ def test_solve_npz_by_time_with_figure(tmp_path, capsys):
     # again: refused, then resumed without solving anything
     rc, _, err = _run(capsys, npz, "--out", out, "--window-ms", 30)
     assert rc == 2 and "exists; use resume" in err
+    # refused before anything else is read: a calibration folder that does not exist is not reached
+    rc, _, err = _run(capsys, npz, "--out", out, "--window-ms", 30, "--method", "rotation", "--calib",
+                      tmp_path / "no_calib")
+    assert rc == 2 and "exists; use resume" in err and "no_calib" not in err
+    parts = tmp_path / "fresh.h5.parts"
+    parts.mkdir()
+    rc, _, err = _run(capsys, npz, "--out", tmp_path / "fresh.h5", "--window-ms", 30)
+    assert rc == 2 and "fresh.h5.parts holds parts of an unfinished run; use resume" in err
+    parts.rmdir()
+    # a result is HDF5: another format's suffix is refused, nothing written
+    rc, _, err = _run(capsys, npz, "--out", tmp_path / "r.npz", "--window-ms", 30)
+    assert rc == 2 and "r.npz: a result file is HDF5; name it .h5 or .hdf5" in err
+    assert not (tmp_path / "r.npz").exists()
     rc, stdout, _ = _run(capsys, npz, "--out", out, "--window-ms", 30, "--resume")
     assert rc == 0 and "(0 solved now, 3 reused)" in stdout
 
@@ -438,3 +451,18 @@ def test_real_recording_every_window_with_min_window_events(tmp_path, capsys):
     assert min(gains) > 0.05
     assert min(sharper) > 1.01
     assert min(ratios) > 0.99 and np.mean(np.array(ratios) > 1.0) > 0.95
+
+
+def test_progress_bars_only_on_a_terminal(tmp_path, capsys, monkeypatch):
+    """stderr captured (not a terminal): no bar unless CMAX_PROGRESS=1; CMAX_PROGRESS=0 wins over a terminal."""
+    npz = _npz(tmp_path)
+    monkeypatch.delenv("CMAX_PROGRESS", raising=False)
+    assert main(["solve", str(npz), "--out", str(tmp_path / "a.h5"), "--window-ms", "30"]) == 0
+    assert "%|" not in capsys.readouterr().err
+    monkeypatch.setenv("CMAX_PROGRESS", "1")
+    assert main(["solve", str(npz), "--out", str(tmp_path / "b.h5"), "--window-ms", "30"]) == 0
+    assert "cmax solve: 100%|" in capsys.readouterr().err
+    monkeypatch.setenv("CMAX_PROGRESS", "0")
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: True, raising=False)
+    assert main(["solve", str(npz), "--out", str(tmp_path / "c.h5"), "--window-ms", "30"]) == 0
+    assert "%|" not in capsys.readouterr().err

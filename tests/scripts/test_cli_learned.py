@@ -184,4 +184,9 @@ def test_bad_input(sim, tmp_path, capsys):
     junk.write_text("x")
     rc, _, err = cli(capsys, "predict", "--checkpoint", junk, "--data", sim["data"], "--dt", 4, "--out",
                      tmp_path / "p.h5", "--no-progress")
-    assert rc == 2 and "cannot read as a torch checkpoint" in err
+    assert rc == 2 and "c.pt: not a torch checkpoint" in err
+    # a result file given as the checkpoint: named as HDF5, not an unpickler's KeyError
+    rc, _, err = cli(capsys, "predict", "--checkpoint", short["data"], "--data", sim["data"], "--dt", 4, "--out",
+                     tmp_path / "p.h5", "--no-progress")
+    assert rc == 2 and "not a torch checkpoint" in err and "it is an HDF5 file" in err and "KeyError" not in err
+    assert not (tmp_path / "p.h5").exists()

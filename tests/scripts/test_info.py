@@ -118,7 +118,7 @@ def test_paths_it_does_not_know(files, tmp_path, capsys):
     assert rc == 2 and "metrics.json: not an evaluation (a JSON list, not an object)" in err
     (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
     rc, _, err = cli(capsys, tmp_path / "bad.pt")
-    assert rc == 2 and "bad.pt: cannot read as a torch checkpoint" in err
+    assert rc == 2 and "bad.pt: not a torch checkpoint (torch.save's zip archive); it is a file starting" in err
 
 
 def test_training_run_folder(tmp_path, capsys):
@@ -156,7 +156,7 @@ def test_unfinished_runs_and_a_folder_of_sequences(files, tmp_path, capsys, monk
     assert rc == 0, err
     assert ("r.h5.parts: part files of an unfinished run (method fake): 3 of 10 windows done; run the command again "
             "with --resume to finish it") in out
-    assert f"{files['data'].parent}: a folder of 1 sequences: {files['data'].name[:-len('_data.hdf5')]}" in out
+    assert f"{files['data'].parent}: a folder of 1 sequence: {files['data'].name[:-len('_data.hdf5')]}" in out
     (tmp_path / "ev" / ".evaluate_parts").mkdir(parents=True)
     (tmp_path / "ev" / ".evaluate_parts" / "windows.jsonl").write_text('{"k": 0}\n{"k": 1}\n')
     rc, out, _ = cli(capsys, tmp_path / "ev")
