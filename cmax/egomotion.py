@@ -51,6 +51,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 from scipy.optimize import minimize
 
+from ._config import check_field_types
 from .camera import PinholeCamera
 from .events import Events, check_window, distinct_pixels
 from .fused_bfgs import minimize_linear_field
@@ -163,6 +164,7 @@ class EgomotionConfig:
     init_directions: int = 600
 
     def __post_init__(self) -> None:
+        check_field_types(self)
         n = len(self.level_scales)
         if n < 1 or len(self.level_max_events) != n or len(self.max_iter) != n:
             raise ValueError("level_scales, level_max_events and max_iter need one entry per level")

@@ -363,7 +363,11 @@ def _ts_images_kernel(x, y, tau, pol, u, v, tau_ref, height, width, eps):
             if q >= 0:
                 s1[base + q] += w
                 st[base + q] += w * tau[i]
-    return s1.reshape((2, height, width)), (st / (s1 + eps)).reshape((2, height, width))
+    t = np.zeros(2 * hw)
+    for q in range(2 * hw):  # cells without weight hold T = 0 (not 0 / 0 where eps is 0)
+        if s1[q] > 0.0:
+            t[q] = st[q] / (s1[q] + eps)
+    return s1.reshape((2, height, width)), t.reshape((2, height, width))
 
 
 @njit(cache=True)
@@ -514,9 +518,14 @@ def splat_vjp(xw, yw, grad_image: np.ndarray, channel=None, weight=None):
 
 
 def timestamp_images(x, y, tau, pol, u, v, tau_ref: float, shape: tuple[int, int], eps: float = 1e-9):
-    """(S1, T): per-polarity weight images and average-timestamp images, each (2, H, W) float64."""
+    """(S1, T): per-polarity weight images and average-timestamp images, each (2, H, W) float64 (T is 0 in
+    cells without weight)."""
     x = _f64(x, "x")
     n = x.shape[0]
+    if not all(float(s).is_integer() and s >= 1 for s in shape) or len(shape) != 2:
+        raise ValueError(f"shape must be two positive integers (height, width), got {tuple(shape)}")
+    if not (np.isfinite(eps) and eps >= 0):
+        raise ValueError(f"eps must be a finite number >= 0 (the denominator offset of T), got {eps}")
     return _ts_images_kernel(x, _f64(y, "y", n), _f64(tau, "tau", n), _channels(pol, n),
                              _f64(u, "u", n), _f64(v, "v", n), float(tau_ref), int(shape[0]),
                              int(shape[1]), float(eps))
@@ -534,6 +543,9 @@ def normalize_mode(normalize) -> str:
     if isinstance(normalize, str) and normalize in NORMALIZE_MODES:
         return normalize
     raise ValueError(f"normalize must be True, False or one of {NORMALIZE_MODES}, got {normalize!r}")
+
+
+_CHECKED_KEPT = 4  # index and channel arrays remembered as checked, per loss
 
 
 class TimestampLoss:
@@ -569,24 +581,48 @@ class TimestampLoss:
         self._touched = np.zeros(min(size, 4096), dtype=np.int64)
         self.last_losses = np.zeros(self.tau_refs.size)
         self.last_counts = np.zeros(self.tau_refs.size, dtype=np.int64)
-        self._pol_checked = None
+        self._pol_checked: list = []  # the arrays last checked (a loss shared by a stereo pair's windows
+        self._idx_checked: list = []  # alternates between theirs), by identity
 
     def _check(self, x, y, tau, pol, u, v, out=None) -> int:
         """The events' count, after the checks that keep the kernel inside its buffers: one length for
         every array (and ``out``) and channel indices in {0, 1}. The channel check is made once per ``pol``
-        array object (a solver passes the same one at every evaluation; do not change it in place)."""
+        array object (a solver passes the same one at every evaluation; the last few are remembered; do not
+        change them in place)."""
         n = x.shape[0]
         if not all(getattr(a, "ndim", 0) == 1 and a.shape[0] == n for a in (y, tau, pol, u, v)):
             raise ValueError(f"x, y, tau, pol, u, v must be 1-D arrays of one length ({n} for x), got "
                              + ", ".join(str(getattr(a, "shape", None)) for a in (y, tau, pol, u, v)))
-        if out is not None and not all(getattr(a, "shape", None) == (n,) for a in out):
-            raise ValueError(f"out must be two ({n},) arrays")
-        if pol is not self._pol_checked:
+        if out is not None and not all(isinstance(a, np.ndarray) and a.shape == (n,) and a.dtype == np.float64
+                                       and a.flags.c_contiguous and a.flags.writeable for a in out):
+            raise ValueError(f"out must be two writable, contiguous float64 ({n},) arrays")
+        if not any(pol is seen for seen in self._pol_checked):
             if pol.dtype != np.int64:
                 raise TypeError(f"pol must be int64 channel indices (polarity_channel(p)), got {pol.dtype}")
             if n and (pol.min() < 0 or pol.max() > 1):
                 raise ValueError(f"pol must hold channel indices 0 or 1, got [{pol.min()}, {pol.max()}]")
-            self._pol_checked = pol
+            self._pol_checked = [pol, *self._pol_checked[:_CHECKED_KEPT - 1]]
+        return n
+
+    def _check_linear_field(self, x, y, tau, pol, iu, wu, iv, wv, k: int, v_offset: int) -> int:
+        """:meth:`_check` for :meth:`linear_field`, and the index and weight arrays' shapes (indices of N
+        rows or of one, weights of N) and range: ``iu`` in [0, K), ``iv + v_offset`` in [0, K). The range is checked
+        once per pair of index arrays and K (a solver passes the same ones at every evaluation; as with
+        ``pol``, do not change them in place)."""
+        n = self._check(x, y, tau, pol, x, x)
+        for name, idx, wts in (("u", iu, wu), ("v", iv, wv)):
+            if not (getattr(idx, "ndim", 0) == 2 and idx.shape[0] in (n, 1)
+                    and getattr(wts, "shape", None) == (n, idx.shape[1])):
+                raise ValueError(f"i{name} must be (N, K{name}) or (1, K{name}) and w{name} (N, K{name}) with N = {n}, "
+                                 f"got {getattr(idx, 'shape', None)}, {getattr(wts, 'shape', None)}")
+            if idx.dtype != np.int64 or wts.dtype != np.float64:
+                raise TypeError(f"i{name} must be int64 and w{name} float64, got {idx.dtype}, {wts.dtype}")
+        if not any(c[0] is iu and c[1] is iv and c[2:] == (k, v_offset) for c in self._idx_checked):
+            for name, idx, off in (("iu", iu, 0), ("iv + v_offset", iv, v_offset)):
+                if idx.size and (idx.min() + off < 0 or idx.max() + off >= k):
+                    raise ValueError(f"{name} must index theta's {k} entries, got [{idx.min() + off}, "
+                                     f"{idx.max() + off}]")
+            self._idx_checked = [(iu, iv, k, v_offset), *self._idx_checked[:_CHECKED_KEPT - 1]]
         return n
 
     @property
@@ -644,15 +680,18 @@ class TimestampLoss:
         :meth:`__call__` on that flow followed by the chain rule.
 
         ``x, y, tau`` float64 (N,), ``pol`` int64 (N,); ``iu, iv`` int64 (N, Ku), (N, Kv) indices into
-        ``theta`` (unchecked), or (1, Ku), (1, Kv): one row for every event (a global model: faster);
-        ``wu, wv`` float64 (N, Ku), (N, Kv); ``theta`` float64 (K,). A patch grid
+        ``theta``, or (1, Ku), (1, Kv): one row for every event (a global model: faster);
+        ``wu, wv`` float64 (N, Ku), (N, Kv); ``theta`` float64 (K,) (lengths, shapes, channels and the
+        indices' range are checked; the last two once per array object, see :meth:`_check_linear_field`). A patch grid
         passes the same (idx, wts) for u and v with ``v_offset`` = the number of patches. ``grad`` False:
         the loss alone (the same value, without the gradient pass: about 0.75 of the cost on 7,500
         events spread over a 442 x 356 canvas).
         """
-        n = x.shape[0]
-        self._prepare(n)
         theta = np.ascontiguousarray(theta, dtype=np.float64)
+        if theta.ndim != 1:
+            raise ValueError(f"theta must be 1-D, got shape {theta.shape}")
+        n = self._check_linear_field(x, y, tau, pol, iu, wu, iv, wv, theta.shape[0], int(v_offset))
+        self._prepare(n)
         out = np.empty(theta.shape[0])
         u, v = np.empty(n), np.empty(n)
         gu, gv = (np.empty(n), np.empty(n)) if grad else (np.empty(0), np.empty(0))

@@ -112,10 +112,14 @@ class RigidField:
         r = np.ascontiguousarray(rho, dtype=np.float64).ravel()
         if r.size != self.num_patches:
             raise ValueError(f"rho must have {self.num_patches} entries (grid {self.grid.grid_shape}), got {r.size}")
+        if not np.all(np.isfinite(r)):  # (a NaN spreads to the gradient but leaves a loss of 0: a false minimum)
+            raise ValueError(f"rho holds NaN/inf ({int(np.sum(~np.isfinite(r)))} of {r.size} entries)")
         if self._fused is None:
             c = np.ascontiguousarray
             self._fused = (c(self.bu), c(self.bv), c(self.au), c(self.av), c(self.idx), c(self.wts))
         n = self.bu.shape[0]
+        if loss._check(x, y, tau, pol, x, x) != n:  # (lengths and channels: the kernel's buffers are sized by them)
+            raise ValueError(f"the events must be this field's {n} points, got {x.shape[0]}")
         loss._prepare(n)
         scratch = [np.empty(n) for _ in range(7)]
         gw, gvel, grho = np.empty(3), np.empty(3), np.empty(self.num_patches)

@@ -135,13 +135,16 @@ def gaussian_iwe(x, y, shape: tuple[int, int], sigma: float = 1.0, weight=None) 
         raise ValueError(f"x and y must be 1-D arrays of one length, got shapes {x.shape} and {y.shape}")
     if h < 1 or w < 1:
         raise ValueError(f"shape must be positive, got {shape}")
-    if not (np.isfinite(sigma) and sigma > 0):
-        raise ValueError(f"sigma must be a positive number of pixels, got {sigma}")
+    if not (np.isfinite(sigma) and 1e-3 <= sigma <= max(h, w)):
+        raise ValueError(f"sigma must be a number of pixels in [0.001, {max(h, w)}] (the image's larger side), "
+                         f"got {sigma}")
     if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
         raise ValueError("x and y must be finite")
     wts = np.ones(x.shape[0]) if weight is None else np.ascontiguousarray(weight, dtype=np.float64)
     if wts.shape != x.shape:
         raise ValueError(f"weight must have shape {x.shape}, got {wts.shape}")
+    if not np.all(np.isfinite(wts)):
+        raise ValueError("weight must be finite")
     out = np.zeros((h, w))
     _gaussian_splat_kernel(x, y, wts, h, w, float(sigma), int(np.ceil(3.0 * sigma)), out)
     return out

@@ -59,6 +59,7 @@ from numba import njit
 from scipy.optimize import minimize
 from threadpoolctl import ThreadpoolController
 
+from ._config import check_field_types
 from .events import Events, check_window, distinct_pixels
 from .loss_kernels import TimestampLoss, splat
 from .patch_model import MODELS, PatchGrid, PatchSampler
@@ -204,6 +205,7 @@ class PatchFlowConfig:
     no_motion_exit_ratio: float = 1.05
 
     def __post_init__(self) -> None:
+        check_field_types(self)
         if self.model not in MODELS:
             raise ValueError(f"unknown patch model {self.model!r}; use one of {MODELS}")
         if self.patch_size < 1 or any(s < 1 for s in self.coarse_patch_sizes):

@@ -122,15 +122,40 @@ def affine_patch_scores(x, y, tau, pol, base_u, base_v, dir_u, dir_v, coefs, sca
     family (a plane sweep: a rotation plus a translation direction times an inverse depth) without
     building (D * K, N) flow arrays."""
     f64 = np.float64
+    x, y, tau, pol, owner = _events(x, y, tau, pol, owner, num_patches, shape)
     du = np.ascontiguousarray(np.atleast_2d(dir_u), dtype=f64)
     dv = np.ascontiguousarray(np.atleast_2d(dir_v), dtype=f64)
-    n = np.shape(x)[0]
-    if du.shape != dv.shape or du.shape[1] != n or np.shape(base_u) != (n,) or np.shape(base_v) != (n,):
+    n = x.shape[0]
+    if (du.ndim != 2 or du.shape != dv.shape or du.shape[1] != n or np.shape(base_u) != (n,)
+            or np.shape(base_v) != (n,)):
         raise ValueError(f"base_u, base_v must be (N,) and dir_u, dir_v (D, N) with N = {n}")
     c = np.ascontiguousarray
-    return _affine_scores_kernel(c(x, f64), c(y, f64), c(tau, f64), c(pol, np.int64), c(base_u, f64), c(base_v, f64),
-                                 du, dv, c(np.ravel(coefs), f64), float(scale), c(owner, np.int64), int(num_patches),
-                                 int(shape[0]), int(shape[1]), float(eps))
+    return _affine_scores_kernel(x, y, tau, pol, c(base_u, f64), c(base_v, f64), du, dv, c(np.ravel(coefs), f64),
+                                 float(scale), owner, int(num_patches), int(shape[0]), int(shape[1]), float(eps))
+
+
+def _events(x, y, tau, pol, owner, num_patches: int, shape) -> tuple:
+    """``x, y, tau`` float64, ``pol`` and ``owner`` int64 contiguous (N,) arrays, checked as the kernels need
+    them: one length, finite coordinates and times, channels 0/1, owners in [0, num_patches), a positive
+    canvas (the kernels index their buffers with them unchecked)."""
+    c = np.ascontiguousarray
+    x, y, tau = c(x, np.float64), c(y, np.float64), c(tau, np.float64)
+    pol, owner = c(pol, np.int64), c(owner, np.int64)
+    n = x.shape[0] if x.ndim == 1 else -1
+    if not all(a.ndim == 1 and a.shape[0] == n for a in (x, y, tau, pol, owner)):
+        raise ValueError("x, y, tau, pol, owner must be 1-D arrays of one length, got "
+                         + ", ".join(str(a.shape) for a in (x, y, tau, pol, owner)))
+    if int(shape[0]) < 1 or int(shape[1]) < 1 or int(num_patches) < 1:
+        raise ValueError(f"shape and num_patches must be positive, got {tuple(shape)}, {num_patches}")
+    if n:
+        if not (np.isfinite(x).all() and np.isfinite(y).all() and np.isfinite(tau).all()):
+            raise ValueError("x, y, tau must be finite")
+        if pol.min() < 0 or pol.max() > 1:
+            raise ValueError(f"pol must hold channel indices 0 or 1, got [{pol.min()}, {pol.max()}]")
+        if owner.min() < 0 or owner.max() >= int(num_patches):
+            raise ValueError(f"owner must be patch indices in [0, {int(num_patches)}), got [{owner.min()}, "
+                             f"{owner.max()}]")
+    return x, y, tau, pol, owner
 
 
 def patch_scores(x, y, tau, pol, u, v, owner, num_patches: int, shape: tuple[int, int],
@@ -143,24 +168,21 @@ def patch_scores(x, y, tau, pol, u, v, owner, num_patches: int, shape: tuple[int
         owner: (N,) patch index of each event. shape: (height, width) of the canvas.
         eps: the denominator offset of T.
     """
+    x, y, tau, pol, owner = _events(x, y, tau, pol, owner, num_patches, shape)
     u = np.ascontiguousarray(np.atleast_2d(u), dtype=np.float64)
     v = np.ascontiguousarray(np.atleast_2d(v), dtype=np.float64)
-    if u.shape != v.shape or u.shape[1] != np.shape(x)[0]:
-        raise ValueError(f"u and v must both be (K, N) with N = {np.shape(x)[0]}, got {u.shape}, {v.shape}")
-    return _scores_kernel(np.ascontiguousarray(x, np.float64), np.ascontiguousarray(y, np.float64),
-                          np.ascontiguousarray(tau, np.float64), np.ascontiguousarray(pol, np.int64), u, v,
-                          np.ascontiguousarray(owner, np.int64), int(num_patches), int(shape[0]),
-                          int(shape[1]), float(eps))
+    if u.ndim != 2 or u.shape != v.shape or u.shape[1] != x.shape[0]:
+        raise ValueError(f"u and v must both be (K, N) with N = {x.shape[0]}, got {u.shape}, {v.shape}")
+    return _scores_kernel(x, y, tau, pol, u, v, owner, int(num_patches), int(shape[0]), int(shape[1]), float(eps))
 
 
 def constant_patch_scores(x, y, tau, pol, flows, owner, num_patches: int, shape: tuple[int, int],
                           eps: float) -> np.ndarray:
     """Scores (K, num_patches) of K constant fields ``flows`` (K, 2) (every event takes flow k; canvas
     pixels per window): :func:`patch_scores` of those fields without building (K, N) flow arrays."""
+    x, y, tau, pol, owner = _events(x, y, tau, pol, owner, num_patches, shape)
     f = np.ascontiguousarray(np.atleast_2d(flows), dtype=np.float64)
     if f.ndim != 2 or f.shape[1] != 2:
         raise ValueError(f"flows must be (K, 2), got {f.shape}")
-    return _constant_scores_kernel(np.ascontiguousarray(x, np.float64), np.ascontiguousarray(y, np.float64),
-                                   np.ascontiguousarray(tau, np.float64), np.ascontiguousarray(pol, np.int64), f,
-                                   np.ascontiguousarray(owner, np.int64), int(num_patches), int(shape[0]),
-                                   int(shape[1]), float(eps))
+    return _constant_scores_kernel(x, y, tau, pol, f, owner, int(num_patches), int(shape[0]), int(shape[1]),
+                                   float(eps))

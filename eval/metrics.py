@@ -67,8 +67,14 @@ def event_count_image(x, y, sensor_size: tuple[int, int]) -> np.ndarray:
     """(H, W) int64 number of events per pixel; coordinates are rounded to the nearest pixel and events
     outside the sensor are ignored."""
     h, w = int(sensor_size[0]), int(sensor_size[1])
-    xi = np.rint(np.asarray(x, dtype=np.float64)).astype(np.int64)
-    yi = np.rint(np.asarray(y, dtype=np.float64)).astype(np.int64)
+    if h < 1 or w < 1:
+        raise MetricsError(f"sensor_size must be positive, got {tuple(sensor_size)}")
+    xf, yf = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
+    if xf.ndim != 1 or xf.shape != yf.shape:
+        raise MetricsError(f"x and y must be 1-D arrays of one length, got {xf.shape} and {yf.shape}")
+    with np.errstate(invalid="ignore"):  # (NaN coordinates fall outside the sensor, as they are ignored)
+        xi = np.rint(np.nan_to_num(xf, nan=-1.0, posinf=-1.0, neginf=-1.0)).astype(np.int64)
+        yi = np.rint(np.nan_to_num(yf, nan=-1.0, posinf=-1.0, neginf=-1.0)).astype(np.int64)
     keep = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
     return np.bincount(yi[keep] * w + xi[keep], minlength=h * w).reshape(h, w)
 
@@ -302,7 +308,8 @@ def arre_rad(R_pred, R_gt, norm: str = "angle") -> float:
 
 def arpe_deg(t_pred, t_gt) -> float:
     """Average relative pose (translation direction) error in degrees:
-    ``mean arccos(t_pred . t_gt / (|t_pred| |t_gt|))`` over (3,) or (N, 3) translations.
+    ``mean arccos(t_pred . t_gt / (|t_pred| |t_gt|))`` over (3,) or (N, 3) translations (computed as the
+    angle between them, ``atan2(|t_pred x t_gt|, t_pred . t_gt)``).
 
     Raises:
         MetricsError: a zero-length translation (its direction is undefined).
@@ -312,13 +319,20 @@ def arpe_deg(t_pred, t_gt) -> float:
     if a.shape != b.shape or a.shape[-1] != 3 or a.ndim not in (1, 2):
         raise MetricsError(f"translations must be matching (3,) or (N, 3), got {a.shape} and {b.shape}")
     _finite_nonempty(a, b, "translations")
+    # each vector scaled by its largest entry first: the directions of 1e200 or 1e-200 long vectors are
+    # exact, where their squared norms would overflow or underflow
+    with np.errstate(invalid="ignore", divide="ignore"):
+        a = a / np.max(np.abs(a), axis=-1, keepdims=True)
+        b = b / np.max(np.abs(b), axis=-1, keepdims=True)
+    a, b = np.nan_to_num(a, nan=0.0), np.nan_to_num(b, nan=0.0)  # (a zero vector stays zero)
     na = np.linalg.norm(a, axis=-1)
     nb = np.linalg.norm(b, axis=-1)
     if np.any(na == 0) or np.any(nb == 0):
         raise MetricsError(f"ARPE is undefined for zero translations ({int(np.sum(na == 0))} predicted, "
                            f"{int(np.sum(nb == 0))} GT)")
-    cos = np.clip(np.sum(a * b, axis=-1) / (na * nb), -1.0, 1.0)
-    return float(np.degrees(np.mean(np.arccos(cos))))
+    # the angle as atan2(|a x b|, a . b): exact near 0 and 180 deg, where arccos of the cosine loses half the digits
+    angle = np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), np.sum(a * b, axis=-1))
+    return float(np.degrees(np.mean(angle)))
 
 
 def pose_at(pose_ts, poses, t_s) -> np.ndarray:

@@ -227,17 +227,15 @@ def _(x, y, tau, pol, u, v, offsets, height, width, tau_refs, eps, normalize, wa
 def _scale_segments(g: Tensor, offsets: Tensor, gu: Tensor, gv: Tensor) -> tuple[Tensor, Tensor]:
     """``(g[b] * gu[i], g[b] * gv[i])`` for the events i of each sample b (the backward of the loss op):
     one numpy multiply per sample, instead of a repeat_interleave and two full-size products."""
-    gs = g.detach().cpu().numpy()
-    offs = offsets.detach().cpu().numpy()
-    a = gu.detach().cpu().numpy()
-    b = gv.detach().cpu().numpy()
+    gs, offs, a, b = _host(g), _host(offsets), _host(gu), _host(gv)  # (bfloat16 as float32: numpy lacks it)
     du = np.empty_like(a)
     dv = np.empty_like(b)
     for k in range(offs.shape[0] - 1):
         sl = slice(int(offs[k]), int(offs[k + 1]))
         np.multiply(a[sl], gs[k], out=du[sl])
         np.multiply(b[sl], gs[k], out=dv[sl])
-    return torch.from_numpy(du).to(gu.device), torch.from_numpy(dv).to(gv.device)
+    return (torch.from_numpy(du).to(device=gu.device, dtype=gu.dtype),
+            torch.from_numpy(dv).to(device=gv.device, dtype=gv.dtype))
 
 
 @_scale_segments.register_fake

@@ -36,16 +36,24 @@ def _check(x, y, t, p, num_bins, height, width):
     for name, a in (("y", y), ("t", t), ("p", p)):
         if a.shape[0] != n:
             raise ValueError(f"{name} has {a.shape[0]} entries, x has {n}")
+    for name, value in (("num_bins", num_bins), ("height", height), ("width", width)):
+        if isinstance(value, bool) or not float(value).is_integer():
+            raise EventsError(f"{name} must be an integer, got {value!r}")
     if int(num_bins) < 2:
         raise EventsError(f"num_bins must be >= 2, got {num_bins}")
     if int(height) < 1 or int(width) < 1:
         raise EventsError(f"image size must be positive, got {height} x {width}")
+    if n and not bool(torch.isfinite(x).all() & torch.isfinite(y).all() & torch.isfinite(t).all()):  # one wait
+        bad = [name for name, a in (("x", x), ("y", y), ("t", t)) if not bool(torch.isfinite(a).all())]
+        raise EventsError(f"{', '.join(bad)} hold(s) NaN/inf")
 
 
 def _per_sample(value, num: int, dtype, device) -> Tensor | None:
     if value is None:
         return None
     out = torch.as_tensor(value, dtype=dtype, device=device).reshape(-1)
+    if not bool(torch.isfinite(out).all()):
+        raise EventsError(f"window bounds must be finite, got {out.tolist()}")
     if out.shape[0] == 1:
         out = out.expand(num)
     if out.shape[0] != num:
@@ -60,7 +68,8 @@ def batched_event_volume(x: Tensor, y: Tensor, t: Tensor, p: Tensor, offsets: Te
 
     Args:
         x, y: (N,) pixel coordinates (x = column); t: (N,) time in s (sorted within a sample);
-            p: (N,) polarity in {-1, +1}; the samples' events concatenated, all on one device.
+            p: (N,) polarity, positive where > 0 and negative otherwise ({-1, +1}, {0, 1} or bool, as
+            :func:`cmax.events.from_arrays` reads it); the samples' events concatenated, all on one device.
         offsets: (B + 1,) sample boundaries: sample b owns events ``offsets[b]:offsets[b + 1]``.
         num_bins: B >= 2 time bins. height, width: image size in pixels.
         t0_s, t1_s: the times mapped to bin 0 and bin B - 1 (a scalar or one per sample); default the
@@ -69,7 +78,8 @@ def batched_event_volume(x: Tensor, y: Tensor, t: Tensor, p: Tensor, offsets: Te
         accumulate_dtype: dtype of the sums (float64 default; the result is rounded to float32 once).
 
     Raises:
-        EventsError: a zero-duration window with more than one event, bad sizes.
+        EventsError: a zero-duration window with more than one event, bad sizes, NaN/inf coordinates,
+            times or bounds.
     """
     _check(x, y, t, p, num_bins, height, width)
     device = x.device
@@ -112,7 +122,7 @@ def batched_event_volume(x: Tensor, y: Tensor, t: Tensor, p: Tensor, offsets: Te
         wgt = torch.ones(n, dtype=torch.float64, device=device)
     else:
         chan_off = torch.zeros(n, dtype=torch.int64, device=device)
-        wgt = p.to(torch.float64)
+        wgt = torch.where(p > 0, 1.0, -1.0).to(torch.float64)  # any encoding: > 0 positive, else negative
     b0 = torch.floor(tstar)
     x0 = torch.floor(xf)
     y0 = torch.floor(yf)

@@ -429,6 +429,35 @@ def test_linear_field_equals_flow_then_chain_rule():
             assert isinstance(alone, float) and alone == with_grad
 
 
+def test_linear_field_refuses_what_would_take_its_kernel_out_of_its_buffers():
+    """Lengths, channels, index shapes and the indices' range are checked before the unchecked kernel runs
+    (a channel of 10**7 wrote far outside the workspace: a segfault)."""
+    rng = np.random.default_rng(3)
+    n, k = 300, 4
+    x, y, tau = rng.uniform(0, 7, n), rng.uniform(0, 5, n), np.sort(rng.random(n))
+    pol = rng.integers(0, 2, n).astype(np.int64)
+    idx, w, theta = rng.integers(0, k, (n, 2)).astype(np.int64), rng.random((n, 2)), np.zeros(k)
+    loss = TimestampLoss((6, 8))
+    ok = loss.linear_field(x, y, tau, pol, idx, w, idx, w, theta)[0]
+    bad_pol = np.full(n, 10**7, np.int64)
+    for args, message in (
+            ((x, y, tau, bad_pol, idx, w, idx, w, theta), "pol must hold channel indices 0 or 1"),
+            ((x, y[:10], tau, pol, idx, w, idx, w, theta), "1-D arrays of one length"),
+            ((x, y, tau, pol, idx + k, w, idx, w, theta), r"iu must index theta's 4 entries, got \[4, 7\]"),
+            ((x, y, tau, pol, idx, w, idx - 1, w, theta), r"iv \+ v_offset must index theta's 4 entries"),
+            ((x, y, tau, pol, idx, w[:3], idx, w, theta), r"wu \(N, Ku\) with N = 300"),
+            ((x, y, tau, pol, idx.astype(np.int32), w, idx, w, theta), "iu must be int64")):
+        with pytest.raises((ValueError, TypeError), match=message):
+            loss.linear_field(*args)
+    with pytest.raises(ValueError, match=r"iv \+ v_offset must index theta's 4 entries, got \[2, 5\]"):
+        loss.linear_field(x, y, tau, pol, idx, w, idx, w, theta, v_offset=2)
+    # the checks leave a good call as it was
+    assert loss.linear_field(x, y, tau, pol, idx, w, idx, w, theta)[0] == ok
+    # an out= of another dtype would be written as float64 bits into integers: refused
+    with pytest.raises(ValueError, match="writable, contiguous float64"):
+        loss(x, y, tau, pol, np.zeros(n), np.zeros(n), out=(np.zeros(n, np.int64), np.zeros(n, np.int64)))
+
+
 @pytest.mark.parametrize("normalize", ["none", "touched", "soft"])
 @pytest.mark.parametrize("refs", [(0.0, 1.0), (0.0, 0.5, 1.0), (0.3,)])
 def test_zero_flow_is_the_call_at_zero_flow_bit_for_bit(normalize, refs):

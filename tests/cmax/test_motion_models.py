@@ -127,6 +127,16 @@ def test_fused_rigid_loss_equals_flow_loss_vjp():
             np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12 * np.abs(b).max())
     with pytest.raises(ValueError, match="rho must have"):
         field.timestamp_loss(loss, x, y, tau, pol, w, v, np.ones(3))
+    # events that are not the field's points, or channels out of range, would overrun the kernel's buffers
+    more = np.concatenate([x, x])
+    with pytest.raises(ValueError, match=f"the events must be this field's {x.size} points, got {2 * x.size}"):
+        field.timestamp_loss(loss, more, more, np.concatenate([tau, tau]), np.concatenate([pol, pol]), w, v, rho)
+    with pytest.raises(ValueError, match="pol must hold channel indices 0 or 1"):
+        field.timestamp_loss(loss, x, y, tau, np.full(x.size, 10**8, np.int64), w, v, rho)
+    nan_rho = rho.copy()
+    nan_rho[0, 0] = np.nan
+    with pytest.raises(ValueError, match=f"rho holds NaN/inf \\(1 of {rho.size} entries\\)"):
+        field.timestamp_loss(loss, x, y, tau, pol, w, v, nan_rho)
 
 
 def test_dense_basis_equals_rigid_flow_dense():

@@ -178,3 +178,23 @@ def test_gaussian_iwe_bad_input():
         gaussian_iwe(np.array([np.nan]), np.zeros(1), (4, 4))
     with pytest.raises(ValueError, match="one length"):
         gaussian_iwe(np.zeros(2), np.zeros(3), (4, 4))
+    # a sigma too small for floats (a bare ZeroDivisionError in the kernel before) or larger than the image
+    # (a 300-digit truncation radius), and NaN weights (a NaN image)
+    for sigma in (1e-300, 1e300, 5.0):
+        with pytest.raises(ValueError, match=r"sigma must be a number of pixels in \[0.001, 4\]"):
+            gaussian_iwe(np.zeros(2), np.zeros(2), (4, 4), sigma=sigma)
+    with pytest.raises(ValueError, match="weight must be finite"):
+        gaussian_iwe(np.zeros(2), np.zeros(2), (4, 4), weight=np.array([1.0, np.nan]))
+
+
+def test_timestamp_images_bad_shape_and_eps():
+    from cmax.loss_kernels import timestamp_images
+    ev = (np.ones(3), np.ones(3), np.linspace(0, 1, 3), np.array([1, 0, 1]), np.zeros(3), np.zeros(3), 0.5)
+    assert timestamp_images(*ev, (4, 5))[0].shape == (2, 4, 5)
+    for shape in ((-2, 4), (2.9, 4), (4,)):
+        with pytest.raises(ValueError, match="shape must be two positive integers"):
+            timestamp_images(*ev, shape)
+    with pytest.raises(ValueError, match="eps must be a finite number >= 0"):
+        timestamp_images(*ev, (4, 5), eps=-1.0)
+    s1, t_img = timestamp_images(*ev, (4, 5), eps=0.0)  # the paper's T: no NaN where no event landed
+    assert np.all(np.isfinite(t_img)) and np.all(t_img[s1 == 0] == 0) and (s1 == 0).any()

@@ -171,6 +171,26 @@ def test_config_validation(kwargs):
         PatchFlowConfig(**kwargs)
 
 
+@pytest.mark.parametrize("kwargs, message", [
+    ({"search_range_px": np.nan}, "search_range_px must hold finite numbers"),
+    ({"search_steps": 3.5}, "search_steps must hold integers, got 3.5"),
+    ({"dither": (0.7, 0.7, np.inf, 0.7)}, "dither must hold finite numbers"),
+    ({"level_max_events": (0, 0, 2000.5, 0)}, "level_max_events must hold integers"),
+    ({"patch_size": True}, "patch_size must hold ints"),
+    ({"eps": "0.05"}, "eps must hold floats"),
+])
+def test_config_fields_hold_their_declared_types(kwargs, message):
+    """A NaN or a fractional count is refused when the config is made, naming the field (it failed in the
+    solve before: "xw holds NaN/inf", which blamed the events, or a TypeError in linspace)."""
+    with pytest.raises(ValueError, match=f"PatchFlowConfig.{message}"):
+        PatchFlowConfig(**kwargs)
+    from cmax.egomotion import EgomotionConfig
+    if "search" in message:
+        with pytest.raises(ValueError, match=f"EgomotionConfig.{message}"):
+            EgomotionConfig(**kwargs)
+    assert PatchFlowConfig(search_steps=np.int64(5), eps=np.float64(0.1), dither=[0.5, 0.5, 0.5, 0.5]).search_steps == 5
+
+
 def test_config_attrs_are_plain():
     attrs = PatchFlowConfig().to_attrs()
     assert attrs["patch_size"] == 16 and isinstance(attrs["level_scales"], list)
@@ -197,6 +217,24 @@ def test_patch_scores_sum_to_the_middle_reference_loss():
                          (30, 200), 0.02)
     mixed = patch_scores(x2, y, tau, pol, u, v, owner, 5, (30, 200), 0.02)
     np.testing.assert_allclose(alone[:, 0], mixed[:, 0], rtol=1e-12)
+
+    # what the kernels would index their buffers with unchecked is refused, by all three (a channel or an
+    # owner of 10**8 was a segfault; a shorter tau, garbage scores)
+    flows = np.zeros((2, 2))
+    calls = {"patch": lambda *a: patch_scores(*a[:4], u, v, a[4], 5, shape, 0.02),
+             "constant": lambda *a: constant_patch_scores(*a[:4], flows, a[4], 5, shape, 0.02),
+             "affine": lambda *a: affine_patch_scores(*a[:4], u[0], v[0], u, v, [0.0, 1.0], 1.0, a[4], 5, shape,
+                                                      0.02)}
+    for name, call in calls.items():
+        assert np.all(np.isfinite(call(x, y, tau, pol, owner))), name
+        for args, message in (((x, y, tau, np.full(n, 10**8), owner), "pol must hold channel indices 0 or 1"),
+                              ((x, y, tau, -np.ones(n, int), owner), "pol must hold channel indices 0 or 1"),
+                              ((x, y, tau, pol, np.full(n, 10**9)), r"owner must be patch indices in \[0, 5\)"),
+                              ((x, y, tau, pol, owner[:-1]), "one length"),
+                              ((x, y, tau[:-1], pol, owner), "one length"),
+                              ((np.full(n, np.nan), y, tau, pol, owner), "must be finite")):
+            with pytest.raises(ValueError, match=message):
+                call(*args)
 
 
 @pytest.mark.parametrize("model", ["constant", "bilinear"])

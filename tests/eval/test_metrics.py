@@ -298,6 +298,14 @@ def test_arre_known_angle_both_norms():
         arre_rad(np.eye(3), np.stack([np.eye(3)]))
 
 
+def test_event_count_image_bad_input():
+    assert event_count_image([0.4, 1.6, np.nan, 99], [0, 0, 0, 0], (2, 3)).tolist() == [[1, 0, 1], [0, 0, 0]]
+    with pytest.raises(MetricsError, match="1-D arrays of one length"):
+        event_count_image([1.0, 2.0], [1.0], (4, 4))
+    with pytest.raises(MetricsError, match="sensor_size must be positive"):
+        event_count_image([1.0], [1.0], (-2, 4))
+
+
 def test_arpe_cases():
     assert arpe_deg([1, 0, 0], [0, 2, 0]) == pytest.approx(90.0)
     assert arpe_deg([1, 1, 0], [3, 3, 0]) == pytest.approx(0.0, abs=1e-6)
@@ -305,6 +313,9 @@ def test_arpe_cases():
     assert arpe_deg([[1, 0, 0], [1, 0, 0]], [[0, 0, 5], [1, 1, 0]]) == pytest.approx((90 + 45) / 2)
     with pytest.raises(MetricsError, match="zero translations"):
         arpe_deg([0, 0, 0], [1, 0, 0])
+    # the direction of a very long or very short vector (its squared norm over- or underflows)
+    assert arpe_deg([1e200, 1e200, 0], [1, 0, 0]) == pytest.approx(45.0)
+    assert arpe_deg([[1e-200, 1e-200, 0], [0, 3e-320, 0]], [[1, 0, 0], [0, 1, 0]]) == pytest.approx(22.5)
     # NaN and empty inputs: an error, not a NaN mean
     with pytest.raises(MetricsError, match=r"translations hold NaN/inf \(1 predicted values, 0 GT\)"):
         arpe_deg([np.nan, 0, 1], [0, 0, 1])

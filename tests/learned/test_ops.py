@@ -203,6 +203,17 @@ def test_float32_inputs_give_float32_loss_and_gradient():
                             pol.numpy(), u32.detach().double().numpy(), v32.detach().double().numpy(), (H, W))
     assert loss.item() == pytest.approx(want, rel=1e-6)
     np.testing.assert_allclose(u32.grad.numpy(), gu, rtol=1e-5, atol=1e-6)
+    # bfloat16 (numpy has no such type): the backward too, not only the forward, in the inputs' dtype
+    ub = u.bfloat16().requires_grad_(True)
+    vb = v.bfloat16().requires_grad_(True)
+    lb = timestamp_loss_op(x.float(), y.float(), tau.float(), pol, ub, vb, H, W)
+    lb.backward()
+    assert lb.dtype == ub.grad.dtype == vb.grad.dtype == torch.bfloat16
+    # against float64 at the same (bfloat16-rounded) flow: only the outputs' rounding differs
+    want_b, gu_b, _ = cmax_loss(x.float().double().numpy(), y.float().double().numpy(), tau.float().double().numpy(),
+                                pol.numpy(), ub.detach().double().numpy(), vb.detach().double().numpy(), (H, W))
+    assert lb.item() == pytest.approx(want_b, rel=1e-2)
+    np.testing.assert_allclose(ub.grad.double().numpy(), gu_b, rtol=1e-2, atol=1e-2 * np.abs(gu_b).max())
 
 
 def test_module_wrapper():

@@ -117,3 +117,27 @@ def test_bad_input():
         batched_event_volume(x, y, t, p, [0, 2, 4], 4, H, W)
     with pytest.raises(EventsError, match="sensor_size"):
         event_volume_from_events(ev, 4)
+    # non-integer sizes are not truncated, NaN/inf coordinates, times and bounds are not dropped silently
+    for args, message in (((x, y, t, p, 2.7, H, W), "num_bins must be an integer, got 2.7"),
+                          ((x, y, t, p, 4, H + 0.5, W), "height must be an integer")):
+        with pytest.raises(EventsError, match=message):
+            event_volume(*args)
+    for name in ("x", "t"):
+        bad = {"x": x, "t": t}[name].clone()
+        bad[2] = float("nan")
+        with pytest.raises(EventsError, match=f"{name} hold"):
+            event_volume(bad if name == "x" else x, y, bad if name == "t" else t, p, 4, H, W)
+    with pytest.raises(EventsError, match="window bounds must be finite"):
+        event_volume(x, y, t, p, 4, H, W, t0_s=float(t[0]), t1_s=float("inf"))
+
+
+def test_polarity_encodings_agree_with_cmax():
+    """{-1, +1}, {0, 1} and bool polarities give the one signed volume (0 was weight 0 before: a volume of
+    the positive events alone)."""
+    ev = _events(3)
+    x, y, t, p = _tensors(ev)
+    want = event_volume(x, y, t, p, 5, H, W)
+    np.testing.assert_allclose(want.numpy(), cmax_volume(ev, 5, (H, W)), rtol=1e-6, atol=1e-6)
+    for enc in ((p > 0).to(torch.int64), p > 0, (p > 0).to(torch.float32)):
+        assert torch.equal(event_volume(x, y, t, enc, 5, H, W), want)
+    assert (p < 0).any() and (p > 0).any()

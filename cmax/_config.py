@@ -1,0 +1,34 @@
+"""The type checks every solver config shares: each field declared ``int`` holds an integer, each ``float`` a
+finite number, and tuples of them likewise, so that a NaN or a fractional count is refused when the config
+is made, naming the field, instead of failing inside a solve with a message that blames the events."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import numbers
+
+__all__ = ["check_field_types"]
+
+_KINDS = {"int": "int", "float": "float", "tuple[int, ...]": "int", "tuple[float, ...]": "float"}
+
+
+def check_field_types(config) -> None:
+    """Raise ``ValueError`` naming the first field of the dataclass ``config`` whose value does not fit its
+    declared type (``int``, ``float``, ``tuple[int, ...]``, ``tuple[float, ...]``; other fields are left to
+    the config's own checks). Booleans are not integers here, and an integer is a fine float."""
+    for f in dataclasses.fields(config):
+        kind = _KINDS.get(f.type if isinstance(f.type, str) else getattr(f.type, "__name__", ""))
+        if kind is None:
+            continue
+        value = getattr(config, f.name)
+        many = f.type.startswith("tuple") if isinstance(f.type, str) else False
+        if many and not isinstance(value, (tuple, list)):
+            raise ValueError(f"{type(config).__name__}.{f.name} must be a tuple of {kind}s, got {value!r}")
+        for v in (value if many else (value,)):
+            if isinstance(v, bool) or not isinstance(v, numbers.Real):
+                raise ValueError(f"{type(config).__name__}.{f.name} must hold {kind}s, got {value!r}")
+            if kind == "int" and not isinstance(v, numbers.Integral):
+                raise ValueError(f"{type(config).__name__}.{f.name} must hold integers, got {value!r}")
+            if kind == "float" and not math.isfinite(v):
+                raise ValueError(f"{type(config).__name__}.{f.name} must hold finite numbers, got {value!r}")
