@@ -91,13 +91,17 @@ class FlowProtocol:
             if getattr(self, attr) not in options:
                 raise ProtocolError(f"{attr}={getattr(self, attr)!r} is not one of {options}")
         if self.crop is not None:
+            if any(isinstance(v, bool) or not float(v).is_integer() for v in self.crop):
+                raise ProtocolError(f"crop must hold whole pixels, got {self.crop}")
             crop = tuple(int(v) for v in self.crop)
             if len(crop) != 4 or crop[0] < 0 or crop[1] < 0 or crop[2] < 1 or crop[3] < 1:
                 raise ProtocolError(f"crop must be (y0, x0, height, width) with non-negative "
                                     f"offsets, got {self.crop}")
             object.__setattr__(self, "crop", crop)
-        if self.hood_row is not None and int(self.hood_row) < 0:
-            raise ProtocolError(f"hood_row must be >= 0, got {self.hood_row}")
+        if self.hood_row is not None:
+            if isinstance(self.hood_row, bool) or not float(self.hood_row).is_integer() or self.hood_row < 0:
+                raise ProtocolError(f"hood_row must be a whole row >= 0, got {self.hood_row}")
+            object.__setattr__(self, "hood_row", int(self.hood_row))
         if self.hood_frame == "crop" and self.hood_row is not None and self.crop is None:
             raise ProtocolError("hood_frame='crop' needs a crop")
         if not self.outlier_px > 0 or not self.outlier_rel >= 0 or not self.outlier_eps >= 0:

@@ -366,8 +366,8 @@ def batched_timestamp_loss_op(x: Tensor, y: Tensor, tau: Tensor, pol: Tensor, u:
     Returns:
         a scalar (or (B,)) tensor in ``u``'s dtype.
     """
-    offs = _as_offsets(offsets, x.shape[0] if isinstance(x, Tensor) else 0,
-                       u.device if isinstance(u, Tensor) else "cpu")
+    offs = _as_offsets(offsets, x.shape[0] if isinstance(x, Tensor) and x.dim() == 1 else 0,
+                       u.device if isinstance(u, Tensor) else "cpu")  # (a 0-d x is refused by the checks next)
     _check_inputs(x, y, tau, pol, u, v, offs, height, width, tau_refs, eps)
     if num_threads is not None and (isinstance(num_threads, bool) or not isinstance(num_threads, int | np.integer)
                                     or num_threads < 1):

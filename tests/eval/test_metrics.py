@@ -76,6 +76,11 @@ def test_protocol_options_and_errors():
         EVF.region_mask((200, 300), outdoor=False)
     with pytest.raises(ProtocolError, match="needs a crop"):
         FlowProtocol("x", hood_row=5, hood_frame="crop")
+    with pytest.raises(ProtocolError, match="hood_row must be a whole row >= 0, got 2.5"):  # (a TypeError later)
+        FlowProtocol("x", hood_row=2.5)
+    with pytest.raises(ProtocolError, match="crop must hold whole pixels"):
+        FlowProtocol("x", crop=(0, 0, 10.5, 20))
+    assert FlowProtocol("x", hood_row=np.int64(190)).hood_row == 190
     with pytest.raises(ProtocolError, match="unknown protocol settings"):
         FlowProtocol.from_dict({"name": "x", "foo": 1})
 

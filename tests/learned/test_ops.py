@@ -248,6 +248,9 @@ def test_inside_torch_compile():
 
 def test_bad_input():
     x, y, tau, pol, u, v = _window(34, 10)
+    scalar = torch.tensor(1.0)
+    with pytest.raises(ValueError, match=r"x must be 1-D \(N,\), got shape \(\)"):  # (an IndexError before)
+        timestamp_loss_op(scalar, scalar, scalar, torch.tensor(0), scalar, scalar, H, W)
     with pytest.raises(ValueError, match="u holds NaN"):
         timestamp_loss_op(x, y, tau, pol, torch.full_like(u, float("nan")), v, H, W)
     with pytest.raises(ValueError, match="pol must be a channel"):
