@@ -8,6 +8,8 @@ import dataclasses
 import math
 import numbers
 
+import numpy as np
+
 __all__ = ["check_field_types"]
 
 _KINDS = {"int": "int", "float": "float", "tuple[int, ...]": "int", "tuple[float, ...]": "float"}
@@ -16,14 +18,18 @@ _KINDS = {"int": "int", "float": "float", "tuple[int, ...]": "int", "tuple[float
 def check_field_types(config) -> None:
     """Raise ``ValueError`` naming the first field of the dataclass ``config`` whose value does not fit its
     declared type (``int``, ``float``, ``tuple[int, ...]``, ``tuple[float, ...]``; other fields are left to
-    the config's own checks). Booleans are not integers here, and an integer is a fine float."""
+    the config's own checks). Booleans are not integers here, and an integer is a fine float. A list or a
+    numpy array given for a tuple field is stored as a tuple (the config is frozen: set in place)."""
     for f in dataclasses.fields(config):
         kind = _KINDS.get(f.type if isinstance(f.type, str) else getattr(f.type, "__name__", ""))
         if kind is None:
             continue
         value = getattr(config, f.name)
         many = f.type.startswith("tuple") if isinstance(f.type, str) else False
-        if many and not isinstance(value, (tuple, list)):
+        if many and isinstance(value, (list, np.ndarray)):  # a list or an array serves: kept as the tuple
+            value = tuple(value.tolist() if isinstance(value, np.ndarray) else value)
+            object.__setattr__(config, f.name, value)
+        if many and not isinstance(value, tuple):
             raise ValueError(f"{type(config).__name__}.{f.name} must be a tuple of {kind}s, got {value!r}")
         for v in (value if many else (value,)):
             if isinstance(v, bool) or not isinstance(v, numbers.Real):

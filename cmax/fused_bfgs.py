@@ -173,7 +173,7 @@ def minimize_linear_field(loss: TimestampLoss, x, y, tau, pol, iu, wu, iv, wv, t
     docstring), in one compiled call.
 
     ``x, y, tau, pol, iu, wu, iv, wv, v_offset``: as :meth:`TimestampLoss.linear_field` (contiguous float64 /
-    int64 arrays, unchecked). ``theta0`` (K,): the start (clipped to the box). ``bounds``: (K, 2) lower and
+    int64 arrays, checked as there). ``theta0`` (K,): the start (clipped to the box). ``bounds``: (K, 2) lower and
     upper bounds. ``scale`` (K,): the units in which a step of ``step0`` is a sensible first step (px of flow
     per unit of each parameter). Returns ``(theta, loss / norm, iterations, evaluations)``.
     """
@@ -187,7 +187,7 @@ def minimize_linear_field(loss: TimestampLoss, x, y, tau, pol, iu, wu, iv, wv, t
         raise ValueError(f"scale needs {k} positive entries, got {scale}")
     if not (norm > 0 and step0 > 0 and max_iter >= 0 and ftol >= 0 and xtol >= 0):
         raise ValueError("norm and step0 must be > 0, max_iter, ftol and xtol >= 0")
-    n = x.shape[0]
+    n = loss._check_linear_field(x, y, tau, pol, iu, wu, iv, wv, k, int(v_offset))  # (the kernel indexes unchecked)
     loss._prepare(n)
     out = np.empty(k)
     f, it, nfev = _bfgs_kernel(x, y, tau, pol, iu, wu, iv, wv, int(v_offset), theta0, np.ascontiguousarray(b[:, 0]),

@@ -23,13 +23,13 @@ Measured with ``python benchmarks/stereo_sync.py`` on the simulator's sequences,
 full-scale 2-3 s sequences of ``benchmarks/stereo_depth.py`` (seeds 1-4) and the half-scale drive s23, the
 estimate is within 2 ms of the shift indoors and within 15 ms on the drives. On shorter (1.5-2 s) half and
 quarter-scale drives an unshifted pair reads +18 to +23 ms with a broad peak: the drives' event rates are
-not the same function of time in both cameras: their views differ by the baseline (going forward, a point
-near one side of the image leaves the two views about b / tan(half field of view) of travel apart, 16 ms at
-8 m/s; with the cameras 1 mm apart the same drive reads +0 ms at a correlation of 0.97). Hence the default
-tolerance of 40 ms, at which no unshifted or 20 ms-shifted pair was refused, a shift of ±50 ms was refused
-in 15 of 18 cases on the nine longer sequences (5 of 16 on eight short ones, most of them inconclusive), and
-+80 ms on all nine. A real single-camera recording split in two (33 events per ms, 2.4 s) was inconclusive
-at every shift: its halves' rates hardly correlate after the filters.
+not the same function of time in both cameras: their views differ by the baseline (with the cameras 1 mm
+apart the same drive reads +0 ms at a correlation of 0.97; likely because, going forward, a point near one
+side of the image leaves the two views about b / tan(half field of view) of travel apart, 16 ms at 8 m/s).
+Hence the default tolerance of 40 ms, at which no unshifted or 20 ms-shifted pair was refused, a shift of
+±50 ms was refused in 15 of 18 cases on the nine longer sequences (5 of 16 on eight short ones, most of them
+inconclusive), and +80 ms on all nine. A real single-camera recording split in two (33 events per ms, 2.4 s)
+was inconclusive at every shift: its halves' rates hardly correlate after the filters.
 """
 
 from __future__ import annotations

@@ -44,6 +44,8 @@ Output, in ``out_dir`` (written atomically; nothing half-written):
                           "n_windows_total", "status_counts",
                           "zero_flow_aee", "zero_flow_outlier_pct"},  # absent if no window was scored;
                                                # zero_flow_*: zero flow's scores on the same pixels
+                                               # ("zero_flow_note" instead where a --resume met windows
+                                               # cached by an earlier version)
      "windows": [{"k", "frame", "t0_s", "t1_s", "status", "aee", "outlier_pct", "n_pixels",
                   "n_events", "zero_flow_aee", "zero_flow_outlier_pct"}, ...],  # NaN written as null
      "egomotion": {"arpe_deg", "arre_rad", "arre_norm", "n_windows",    # when the result has velocities
@@ -499,9 +501,12 @@ def _aggregate(records: list[dict]) -> dict | None:
     agg = {"aee": float(np.mean(aee)), "outlier_pct": float(np.mean(out)), "n_windows": len(used),
            "n_empty": len(records) - len(used), "n_pixels": int(sum(r["n_pixels"] for r in used)),
            "n_windows_total": len(records), "status_counts": counts}
-    if all(r.get("zero_flow_aee") is not None for r in used):  # (windows cached by an earlier version lack it)
+    if all(r.get("zero_flow_aee") is not None for r in used):
         agg["zero_flow_aee"] = float(np.mean([r["zero_flow_aee"] for r in used]))
         agg["zero_flow_outlier_pct"] = float(np.mean([r["zero_flow_outlier_pct"] for r in used]))
+    else:  # windows cached by an earlier version (a --resume) lack it
+        agg["zero_flow_note"] = ("no zero-flow reference: some windows were cached by an earlier version "
+                                 "(evaluate again without --resume to score it)")
     return agg
 
 

@@ -645,7 +645,7 @@ def train(config: TrainConfig, data_files: str | os.PathLike | Sequence[str | os
         run_dir: folder for ``checkpoint.pt``, ``metrics.csv`` and ``config.json`` (created).
         resume: continue from ``run_dir/checkpoint.pt`` (its architecture and config must match
             ``config``, except ``steps``, ``checkpoint_every``, ``num_workers`` and ``device``).
-        progress: a tqdm progress bar.
+        progress: a tqdm progress bar (the validation AEE after each checkpoint is printed either way).
 
     Returns:
         ``{"steps": total steps done, "start_step": step this call started at, "final_loss",
@@ -869,7 +869,7 @@ def _run_training(config, run_dir: Path, ckpt: dict | None, model: torch.nn.Modu
             if new:
                 w.writerow(list(row))
             w.writerow([repr(v) if isinstance(v, float) else v for v in row.values()])
-        if progress and "aee" in row:
+        if lead and "aee" in row:  # a result, printed with or without the bar (a log file keeps it)
             bar.write(f"step {step}: validation AEE {row['aee']:.4g} px over {row['n_windows']} windows")
 
     def state() -> dict:

@@ -43,8 +43,9 @@ def _check(x, y, t, p, num_bins, height, width):
         raise EventsError(f"num_bins must be >= 2, got {num_bins}")
     if int(height) < 1 or int(width) < 1:
         raise EventsError(f"image size must be positive, got {height} x {width}")
-    if n and not bool(torch.isfinite(x).all() & torch.isfinite(y).all() & torch.isfinite(t).all()):  # one wait
-        bad = [name for name, a in (("x", x), ("y", y), ("t", t)) if not bool(torch.isfinite(a).all())]
+    arrays = (("x", x), ("y", y), ("t", t)) + ((("p", p),) if p.is_floating_point() else ())
+    if n and not bool(torch.stack([torch.isfinite(a).all() for _, a in arrays]).all()):  # one wait
+        bad = [name for name, a in arrays if not bool(torch.isfinite(a).all())]
         raise EventsError(f"{', '.join(bad)} hold(s) NaN/inf")
 
 

@@ -120,7 +120,7 @@ def _add_solve(p: argparse.ArgumentParser) -> None:
                         "(the flow in px/s is then estimated over that longer time); default 0: off")
     p.add_argument("--sensor-size", type=int, nargs=2, default=None, metavar=("H", "W"),
                    help="sensor height and width; checked against the file")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-progress", action="store_true", help=_NO_PROGRESS_HELP)
     p.add_argument("--figure", default=None, metavar="FIG.png",
                    help="write a before/after figure of warped events for a few windows")
     p.add_argument("--method", choices=SOLVE_METHODS, default="patch",
@@ -666,7 +666,7 @@ def _add_evaluate(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resume", action="store_true", help="reuse the finished windows of an earlier run")
     p.add_argument("--overwrite", action="store_true",
                    help="replace an earlier evaluation of other inputs in --out (refused without it)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-progress", action="store_true", help=_NO_PROGRESS_HELP)
     p.add_argument("--method", default=None, metavar="NAME",
                    help="row label in tables (default: the result's method attribute)")
     p.add_argument("--sequence", default=None, metavar="NAME",
@@ -701,7 +701,7 @@ def _run_evaluate(args) -> int:
         print(f"{head}: AEE {s['aee']:.3f} px, {s['outlier_pct']:.2f} % outliers over {s['n_windows']} of "
               f"{s['n_windows_total']} windows" + (f" (flagged: {flagged})" if flagged else "")
               + (f"; zero flow there: {s['zero_flow_aee']:.3f} px, {s['zero_flow_outlier_pct']:.2f} %"
-                 if "zero_flow_aee" in s else ""))
+                 if "zero_flow_aee" in s else f"; {s['zero_flow_note']}" if "zero_flow_note" in s else ""))
     else:
         counts = m["flow_not_evaluated"]["status_counts"]
         print(f"{head}: no window could be scored ("
@@ -842,7 +842,7 @@ def _add_simulate(p: argparse.ArgumentParser) -> None:
                    help="pinhole (default): rectified cameras, no distortion; mvsec: MVSEC's fisheye lenses on both "
                         "cameras, the events, frames, GT flow and depth_image_raw on the raw grid, the lenses' "
                         "calibration and rectification maps in NAME_calib/ (solve with --rectify)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-progress", action="store_true", help=_NO_PROGRESS_HELP)
     p.add_argument("--overwrite", action="store_true", help="replace an existing sequence of that name")
     p.add_argument("--list", action="store_true", help="list the scenes and exit")
 
@@ -919,7 +919,7 @@ def _add_train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=None, metavar="T",
                    help="torch threads (overrides the config's threads; default: torch's, one per core). Give "
                         "concurrent runs their share: two at the default on 2 cores ran 13-22x slower")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-progress", action="store_true", help=_NO_PROGRESS_HELP)
 
 
 def _run_train(args) -> int:
@@ -1047,7 +1047,7 @@ def _add_predict(p: argparse.ArgumentParser) -> None:
     again.add_argument("--resume", action="store_true",
                        help="continue an interrupted run (its parts in RESULT.h5.parts/) with the same checkpoint, "
                             "data and options, or keep its finished result")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-progress", action="store_true", help=_NO_PROGRESS_HELP)
 
 
 def _run_predict(args) -> int:
@@ -1183,7 +1183,7 @@ def _add_demo(p: argparse.ArgumentParser) -> None:
     p.add_argument("--all-windows", action="store_true",
                    help="score every window, not only MVSEC's evaluated sections")
     p.add_argument("--no-real", action="store_true", help="skip the bundled real DAVIS 346 recording")
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--no-progress", action="store_true", help=_NO_PROGRESS_HELP)
 
 
 def _run_demo(args) -> int:
@@ -1354,12 +1354,20 @@ def _format_warning(message, category, filename, lineno, line=None) -> str:
     return f"cmax: warning: {' '.join(str(message).split())}\n"
 
 
+_NO_PROGRESS_HELP = "no progress bars (drawn on a terminal only; CMAX_PROGRESS=1 draws them anywhere)"
+
+
 def _progress_wanted() -> bool:
     """Progress bars by default only where stderr is a terminal; ``CMAX_PROGRESS=1`` keeps them elsewhere
     (``0``: never)."""
-    forced = os.environ.get("CMAX_PROGRESS", "").strip()
-    if forced in ("0", "1"):
-        return forced == "1"
+    forced = os.environ.get("CMAX_PROGRESS", "").strip().lower()
+    if forced in ("1", "true", "yes", "on"):
+        return True
+    if forced in ("0", "false", "no", "off"):
+        return False
+    if forced:
+        print(f"cmax: warning: CMAX_PROGRESS={forced!r} is not 1 or 0 (true/false, yes/no, on/off): ignored",
+              file=sys.stderr)
     try:
         return sys.stderr.isatty()
     except (AttributeError, ValueError):  # a replaced or closed stream

@@ -87,6 +87,14 @@ def test_bad_input():
         minimize_linear_field(loss, *args, np.zeros(2), bounds, np.ones(2), norm=0.0, v_offset=1)
     with pytest.raises(ValueError, match="bounds"):
         minimize_linear_field(loss, *args, np.zeros(2), [(-M, M)], np.ones(2), norm=norm, v_offset=1)
+    # what the compiled kernel would index unchecked (a channel of 10**7: a segfault before)
+    x, y, tau, pol, idx, wts, _, _ = args
+    bad_pol = np.full_like(pol, 10**7)
+    with pytest.raises(ValueError, match="pol must hold channel indices 0 or 1"):
+        minimize_linear_field(loss, x, y, tau, bad_pol, idx, wts, idx, wts, np.zeros(2), bounds, np.ones(2),
+                              norm=norm, v_offset=1)
+    with pytest.raises(ValueError, match=r"iv \+ v_offset must index theta's 2 entries"):
+        minimize_linear_field(loss, *args, np.zeros(2), bounds, np.ones(2), norm=norm, v_offset=2)
 
 
 def test_xtol_stops_at_the_first_short_backtracked_step():

@@ -188,7 +188,11 @@ def test_config_fields_hold_their_declared_types(kwargs, message):
     if "search" in message:
         with pytest.raises(ValueError, match=f"EgomotionConfig.{message}"):
             EgomotionConfig(**kwargs)
-    assert PatchFlowConfig(search_steps=np.int64(5), eps=np.float64(0.1), dither=[0.5, 0.5, 0.5, 0.5]).search_steps == 5
+    assert PatchFlowConfig(search_steps=np.int64(5), eps=np.float64(0.1)).search_steps == 5
+    # a list or an array for a tuple field is kept as the tuple (a list met `+ tuple` later: a TypeError)
+    c = PatchFlowConfig(dither=[0.5, 0.5, 0.5, 0.5], level_scales=np.array([0.125, 0.25, 0.5, 1.0]))
+    assert c.dither == (0.5,) * 4 and c.level_scales == (0.125, 0.25, 0.5, 1.0)
+    assert PatchFlowConfig(tau_refs=np.array([0.0, 1.0])).tau_refs == (0.0, 1.0)
 
 
 def test_config_attrs_are_plain():

@@ -345,6 +345,30 @@ def test_resume_skips_finished_windows(seq, tmp_path, monkeypatch):
     assert calls == list(range(16))
 
 
+def test_resume_over_windows_cached_without_the_zero_flow_reference(seq, tmp_path, monkeypatch):
+    """Windows cached by a version before the zero-flow reference: scored as they are, the reference left
+    out with a note instead of a mean over some windows."""
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V)
+    out = tmp_path / "out"
+    real = ev_mod._evaluate_window
+
+    def older(inp, k, *a):
+        if k == 5:
+            raise KeyboardInterrupt
+        rec = real(inp, k, *a)
+        rec.pop("zero_flow_aee"), rec.pop("zero_flow_outlier_pct")
+        return rec
+
+    monkeypatch.setattr(ev_mod, "_evaluate_window", older)
+    with pytest.raises(KeyboardInterrupt):
+        run(seq, pred, out)
+    monkeypatch.setattr(ev_mod, "_evaluate_window", real)
+    s = run(seq, pred, out, resume=True)["sequence_metrics"]
+    assert s["n_windows"] == 16 and "zero_flow_aee" not in s and "without --resume" in s["zero_flow_note"]
+    s = run(seq, pred, out)["sequence_metrics"]
+    assert "zero_flow_note" not in s and s["zero_flow_aee"] > 0
+
+
 def test_resume_tolerates_a_cut_line(seq, tmp_path):
     pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V)
     out = tmp_path / "out"

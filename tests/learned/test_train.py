@@ -377,12 +377,15 @@ def test_torn_metrics_row_and_disk_full_keep_the_run_consistent(straight, sim_fi
     assert sorted(p.name for p in copy.iterdir()) == ["checkpoint.pt", "config.json", "metrics.csv"]
 
 
-def test_validation_aee_after_every_checkpoint(sim_file, tmp_path):
+def test_validation_aee_after_every_checkpoint(sim_file, tmp_path, capsys):
     gt = sim_file.with_name(sim_file.name.replace("_data.hdf5", "_gt.hdf5"))
     cfg = dataclasses.replace(CFG, steps=2, checkpoint_every=1, val_data=str(sim_file), val_gt=str(gt),
                               val_num_events=500)
     s = train(cfg, sim_file, tmp_path, progress=False)
     assert [v["step"] for v in s["validation"]] == [1, 2]
+    # printed without the bar too (a log file keeps the figures; the CLI draws bars on a terminal only)
+    out = capsys.readouterr().out
+    assert "step 1: validation AEE" in out and "step 2: validation AEE" in out
     assert all(v["aee"] > 0 and v["n_windows"] > 0 for v in s["validation"])
     with open(tmp_path / "validation.csv", newline="") as fh:
         rows = list(csv.reader(fh))

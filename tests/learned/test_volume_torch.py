@@ -122,11 +122,12 @@ def test_bad_input():
                           ((x, y, t, p, 4, H + 0.5, W), "height must be an integer")):
         with pytest.raises(EventsError, match=message):
             event_volume(*args)
-    for name in ("x", "t"):
-        bad = {"x": x, "t": t}[name].clone()
-        bad[2] = float("nan")
+    for name in ("x", "t", "p"):
+        arrays = {"x": x, "y": y, "t": t, "p": p.to(torch.float64)}
+        arrays[name] = arrays[name].clone()
+        arrays[name][2] = float("nan")
         with pytest.raises(EventsError, match=f"{name} hold"):
-            event_volume(bad if name == "x" else x, y, bad if name == "t" else t, p, 4, H, W)
+            event_volume(*arrays.values(), 4, H, W)
     with pytest.raises(EventsError, match="window bounds must be finite"):
         event_volume(x, y, t, p, 4, H, W, t0_s=float(t[0]), t1_s=float("inf"))
 

@@ -466,3 +466,15 @@ def test_progress_bars_only_on_a_terminal(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(sys.stderr, "isatty", lambda: True, raising=False)
     assert main(["solve", str(npz), "--out", str(tmp_path / "c.h5"), "--window-ms", "30"]) == 0
     assert "%|" not in capsys.readouterr().err
+    # a terminal draws them; "yes" is a 1; a value of neither kind is named and ignored
+    monkeypatch.delenv("CMAX_PROGRESS")
+    assert main(["solve", str(npz), "--out", str(tmp_path / "d.h5"), "--window-ms", "30"]) == 0
+    assert "cmax solve: 100%|" in capsys.readouterr().err
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: False, raising=False)
+    monkeypatch.setenv("CMAX_PROGRESS", "yes")
+    assert main(["solve", str(npz), "--out", str(tmp_path / "e.h5"), "--window-ms", "30"]) == 0
+    assert "cmax solve: 100%|" in capsys.readouterr().err
+    monkeypatch.setenv("CMAX_PROGRESS", "maybe")
+    assert main(["solve", str(npz), "--out", str(tmp_path / "f.h5"), "--window-ms", "30"]) == 0
+    err = capsys.readouterr().err
+    assert "CMAX_PROGRESS='maybe' is not 1 or 0" in err and "%|" not in err
