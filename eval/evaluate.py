@@ -480,9 +480,8 @@ def _evaluate_window(inp: _Inputs, k: int, protocol: FlowProtocol, outdoor: bool
     except MetricsError as exc:
         rec["status"] = f"pred_nonfinite: {_one_line(exc)}"
         return rec
-    zero = flow_error(np.zeros_like(gt_px), gt_px, count, protocol, outdoor, gt_valid)  # the reference
     rec.update(aee=res["aee"], outlier_pct=res["outlier_pct"], n_pixels=int(res["n_pixels"]),
-               zero_flow_aee=zero["aee"], zero_flow_outlier_pct=zero["outlier_pct"])
+               zero_flow_aee=res["zero_flow_aee"], zero_flow_outlier_pct=res["zero_flow_outlier_pct"])
     if res["n_pixels"] == 0:
         rec["status"] = "no_pixels"
     return rec

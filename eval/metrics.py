@@ -137,8 +137,9 @@ def flow_error(pred_px, gt_px, event_count_image, protocol: FlowProtocol, outdoo
         outdoor: drop the car hood rows.
         gt_valid: optional (H, W) propagation mask (used when ``protocol.use_gt_valid_mask``).
     Returns:
-        dict ``aee`` (px), ``outlier_pct`` (0..100), ``n_pixels``; aee and outlier_pct are NaN when no
-        pixel is evaluated.
+        dict ``aee`` (px), ``outlier_pct`` (0..100), ``n_pixels``, and ``zero_flow_aee``,
+        ``zero_flow_outlier_pct``: zero flow's on the same pixels (the reference); the scores are NaN when
+        no pixel is evaluated.
     Raises:
         MetricsError: mismatched shapes, or a NaN/inf prediction on an evaluated pixel.
     """
@@ -149,22 +150,25 @@ def flow_error(pred_px, gt_px, event_count_image, protocol: FlowProtocol, outdoo
     mask = flow_eval_mask(gt, event_count_image, protocol, outdoor, gt_valid)
     n = int(mask.sum())
     if n == 0:
-        return {"aee": float("nan"), "outlier_pct": float("nan"), "n_pixels": 0}
+        return {"aee": float("nan"), "outlier_pct": float("nan"), "n_pixels": 0, "zero_flow_aee": float("nan"),
+                "zero_flow_outlier_pct": float("nan")}
     p = pred[:, mask]
     g = gt[:, mask]
     if not np.all(np.isfinite(p)):
         raise MetricsError(f"prediction holds NaN/inf at {int(np.sum(~np.isfinite(p).all(0)))} "
                            f"evaluated pixel(s)")
+    mag = np.sqrt(g[0] ** 2 + g[1] ** 2)  # (zero flow's endpoint error)
+
+    def outliers(ee: np.ndarray) -> float:
+        if protocol.outlier == "evflownet":
+            return 100.0 * (1.0 - float(np.count_nonzero(ee < protocol.outlier_px)) / (n + protocol.outlier_eps))
+        if protocol.outlier == "ee_gt_3":
+            return 100.0 * np.count_nonzero(ee > protocol.outlier_px) / n
+        return 100.0 * np.count_nonzero((ee > protocol.outlier_px) & (ee > protocol.outlier_rel * mag)) / n
+
     ee = np.sqrt((p[0] - g[0]) ** 2 + (p[1] - g[1]) ** 2)
-    if protocol.outlier == "evflownet":
-        share_good = float(np.count_nonzero(ee < protocol.outlier_px)) / (n + protocol.outlier_eps)
-        outlier = 100.0 * (1.0 - share_good)
-    elif protocol.outlier == "ee_gt_3":
-        outlier = 100.0 * np.count_nonzero(ee > protocol.outlier_px) / n
-    else:
-        mag = np.sqrt(g[0] ** 2 + g[1] ** 2)
-        outlier = 100.0 * np.count_nonzero((ee > protocol.outlier_px) & (ee > protocol.outlier_rel * mag)) / n
-    return {"aee": float(ee.mean()), "outlier_pct": float(outlier), "n_pixels": n}
+    return {"aee": float(ee.mean()), "outlier_pct": float(outliers(ee)), "n_pixels": n,
+            "zero_flow_aee": float(mag.mean()), "zero_flow_outlier_pct": float(outliers(mag))}
 
 
 def aggregate_flow_errors(per_window: Iterable[dict]) -> dict:

@@ -32,6 +32,7 @@ from torch import Tensor
 
 from cmax.loss_kernels import normalize_mode
 
+from ._checks import nonfinite_names
 from .ops import (
     _REDUCTIONS,
     NonFiniteInputError,
@@ -49,12 +50,9 @@ _BACKENDS = ("auto", "numba", "torch")
 def _validate_values(pol: Tensor, offsets: Tensor, n: int, values=()) -> None:
     """Data checks (they synchronise a GPU; skipped while compiling): ``values`` are (name, tensor) pairs that
     must be finite (NaN would otherwise turn the loss NaN with no word of where it came from)."""
-    if values:  # one wait for the device: the sums are finite when every entry is (or one overflowed)
-        sums = torch.stack([t.detach().sum().to(torch.float64) for _, t in values])
-        if not bool(torch.isfinite(sums).all()):
-            for name, t in values:
-                if not bool(torch.isfinite(t.detach()).all()):
-                    raise NonFiniteInputError(f"timestamp loss: {name} holds NaN/inf")
+    bad = nonfinite_names(values)
+    if bad:
+        raise NonFiniteInputError(f"timestamp loss: {bad[0]} holds NaN/inf")
     if n and (int(pol.min()) < 0 or int(pol.max()) > 1):
         raise ValueError(f"timestamp loss: pol must be a channel index 0/1, got values in "
                          f"[{int(pol.min())}, {int(pol.max())}]")

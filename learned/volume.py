@@ -23,6 +23,8 @@ from torch import Tensor
 
 from cmax.events import Events, EventsError
 
+from ._checks import nonfinite_names
+
 __all__ = ["batched_event_volume", "event_volume", "event_volume_from_events"]
 
 
@@ -43,9 +45,8 @@ def _check(x, y, t, p, num_bins, height, width):
         raise EventsError(f"num_bins must be >= 2, got {num_bins}")
     if int(height) < 1 or int(width) < 1:
         raise EventsError(f"image size must be positive, got {height} x {width}")
-    arrays = (("x", x), ("y", y), ("t", t)) + ((("p", p),) if p.is_floating_point() else ())
-    if n and not bool(torch.stack([torch.isfinite(a).all() for _, a in arrays]).all()):  # one wait
-        bad = [name for name, a in arrays if not bool(torch.isfinite(a).all())]
+    bad = nonfinite_names((("x", x), ("y", y), ("t", t)) + ((("p", p),) if p.is_floating_point() else ()))
+    if bad:
         raise EventsError(f"{', '.join(bad)} hold(s) NaN/inf")
 
 

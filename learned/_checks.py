@@ -1,0 +1,20 @@
+"""Input checks the torch paths share."""
+
+from __future__ import annotations
+
+import torch
+
+__all__ = ["nonfinite_names"]
+
+
+def nonfinite_names(pairs) -> list[str]:
+    """The names of the ``(name, tensor)`` pairs whose tensor holds NaN or inf, with one wait for the device
+    where none does: the tensors' sums are finite when every entry is (a sum that merely overflowed is then
+    looked at entry by entry, and not named)."""
+    pairs = [(name, t.detach()) for name, t in pairs if t.numel()]
+    if not pairs:
+        return []
+    sums = torch.stack([t.sum().to(torch.float64) for _, t in pairs])
+    if bool(torch.isfinite(sums).all()):
+        return []
+    return [name for name, t in pairs if not bool(torch.isfinite(t).all())]
