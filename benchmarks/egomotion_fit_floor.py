@@ -6,8 +6,9 @@ Usage::
 
 For every ``step``-th window of ``dt`` frames (left camera) it fits a rigid motion with one inverse depth
 per point (:func:`cmax.rigid_fit.fit_rigid_to_flow`) to the flow at (at most 4,000) pixels that hold
-events, and prints the mean and median angle between the fitted translation direction and the GT one
-(as ``cmax evaluate``'s ARPE: the relative pose of the window). Flows fitted:
+events, and prints the mean and median angle between the fitted translation and the GT one (as ``cmax
+evaluate``'s ARPE: the relative pose of the window, the fitted motion's SE(3) exponential,
+:mod:`cmax.se3`; before 2026-12-15 the fitted velocity's direction itself). Flows fitted:
 
 - ``GT flow``: the exact GT displacement of the window (``eval.flow_gt.propagate_flow_gt``). Its ARPE
   is a floor for any method that goes through the flow: what remains is the window's finite motion
@@ -29,6 +30,7 @@ from cmax.camera import PinholeCamera
 from cmax.mvsec import MvsecData
 from cmax.result_file import read_result
 from cmax.rigid_fit import fit_rigid_to_flow
+from cmax.se3 import twist_to_pose
 from eval.calibration import find_camchain, read_camchain
 from eval.flow_gt import propagate_flow_gt
 from eval.metrics import arpe_deg, pose_at, relative_pose
@@ -77,9 +79,11 @@ def main(argv=None) -> int:
         flows = {"GT flow": (disp, has & valid)}
         if pred is not None:
             flows["result flow"] = (pred.flow_px_per_s[k] * (t1 - t0), has)
-            v = pred.extras.get("linear_velocity")
-            if v is not None and np.all(np.isfinite(v[k])) and np.linalg.norm(v[k]) > 0:
-                angles["result velocity"].append(arpe_deg(np.asarray(v[k], np.float64), t_gt))
+            v, w = pred.extras.get("linear_velocity"), pred.extras.get("angular_velocity_rad_per_s")
+            if v is not None and w is not None and np.all(np.isfinite(v[k])) and np.linalg.norm(v[k]) > 0:
+                # the window's translation, as cmax evaluate reads the velocities (cmax.se3)
+                step = twist_to_pose(np.asarray(w[k], np.float64), np.asarray(v[k], np.float64), t1 - t0)[1]
+                angles["result velocity"].append(arpe_deg(step, t_gt))
         for name, (flow, mask) in flows.items():
             yy, xx = np.nonzero(mask)
             if yy.size < 6:
@@ -88,7 +92,7 @@ def main(argv=None) -> int:
             yy, xx = yy[pick], xx[pick]
             fit = fit_rigid_to_flow(cam, xx.astype(np.float64), yy.astype(np.float64), flow[0, yy, xx],
                                     flow[1, yy, xx])
-            angles[name].append(arpe_deg(fit.direction, t_gt))
+            angles[name].append(arpe_deg(twist_to_pose(fit.omega, fit.direction, 1.0)[1], t_gt))  # per window
     print(f"{args.data}, dt = {args.dt}, windows with step {args.step}")
     print("| flow fitted | windows | ARPE mean (deg) | median | share under 3 deg |")
     print("|---|---|---|---|---|")

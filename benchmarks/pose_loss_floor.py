@@ -50,10 +50,10 @@ from cmax.loss_kernels import sample
 from cmax.motion_models import DenseRigidBasis
 from cmax.mvsec import MvsecData
 from cmax.objectives import iwe_gradient_magnitude_loss, iwe_variance_loss
+from cmax.se3 import pose_to_twist, twist_to_pose
 from cmax.stereo import DEPTH_SAMPLINGS, StereoEgomotionSolver, rigid_linear_bases
 from eval.metrics import arpe_deg, pose_at, relative_pose
 from eval.mvsec_gt import MvsecGT
-from learned.egodepth_geometry import rotation_matrix_to_rotvec
 from learned.train_egodepth import load_stereo_cameras
 
 __all__ = ["OBJECTIVES", "main", "pose_loss_floor"]
@@ -127,21 +127,25 @@ def pose_loss_floor(data_path, gt_path, calib, dt: int = 1, step: int = 4, min_e
         for ev, t0, t1, rel, rho, rev, tau_depth in cases:
             dur = t1 - t0
             t_gt = rel[:3, 3]
-            w = rotation_matrix_to_rotvec(rel[:3, :3][None])[0] / dur
+            # the GT motion as the constant body velocities the solvers model (cmax.se3)
+            w, v = pose_to_twist(rel[:3, :3], t_gt, dur)
             # where the GT motion puts each event at the depth frame's time (the GT flow, px/s)
-            at = {"depth_flow": dense.flow(w, t_gt / dur, rho), "tau_ref": tau_depth}
+            at = {"depth_flow": dense.flow(w, v, rho), "tau_ref": tau_depth}
             v_mean = mean_dir * np.linalg.norm(t_gt) / dur
+
+            def arpe(motion, dur=dur, t_gt=t_gt):  # a refined (w, v), scored as cmax evaluate scores it
+                return arpe_deg(twist_to_pose(motion[0], motion[1], dur)[1], t_gt)
+
             if objective != "timestamp":
-                from_gt.append(arpe_deg(_contrast_refine(objective, left, ev, t0, t1, rho, w, t_gt / dur)[1], t_gt))
-                from_mean.append(arpe_deg(_contrast_refine(objective, left, ev, t0, t1, rho, np.zeros(3), v_mean)[1],
-                                          t_gt))
+                from_gt.append(arpe(_contrast_refine(objective, left, ev, t0, t1, rho, w, v)))
+                from_mean.append(arpe(_contrast_refine(objective, left, ev, t0, t1, rho, np.zeros(3), v_mean)))
                 baseline.append(arpe_deg(mean_dir, t_gt))
                 continue
-            out = solver.refine_with_depth(ev, t0, t1, rho, w, t_gt / dur, right_events=rev, **at)
+            out = solver.refine_with_depth(ev, t0, t1, rho, w, v, right_events=rev, **at)
             at_start += out is None
-            from_gt.append(0.0 if out is None else arpe_deg(out[1], t_gt))
+            from_gt.append(0.0 if out is None else arpe(out))
             out = solver.refine_with_depth(ev, t0, t1, rho, np.zeros(3), v_mean, right_events=rev, **at)
-            from_mean.append(arpe_deg(mean_dir, t_gt) if out is None else arpe_deg(out[1], t_gt))
+            from_mean.append(arpe_deg(mean_dir, t_gt) if out is None else arpe(out))
             baseline.append(arpe_deg(mean_dir, t_gt))
         return {"from_gt": np.array(from_gt), "from_mean": np.array(from_mean), "mean_direction": np.array(baseline),
                 "at_start": at_start, "windows": len(cases)}

@@ -86,8 +86,11 @@ Optional depth and egomotion (used when the result file has these extra per-wind
   ``n_capped_pixels``), as ``depth_scale_aligned``, never as metric ``depth`` (the tables show only the
   latter).
 * ``angular_velocity_rad_per_s`` (K, 3) and optionally ``linear_velocity`` (K, 3) (any unit; only
-  the direction is scored): the camera's velocity in its own frame at ``t0``, constant over the
-  window, so the predicted relative pose is ``R = exp(hat(w) (t1 - t0))``, ``t = v (t1 - t0)``; compared
+  the direction is scored): the camera's velocities in its own moving frame, constant over the
+  window, so the predicted relative pose is their SE(3) exponential over the window,
+  ``R = exp(hat(w) (t1 - t0))``, ``t = V(w (t1 - t0)) v (t1 - t0)`` (:func:`cmax.se3.twist_to_pose`; before
+  2026-12-15 ``t = v (t1 - t0)``, which is the velocity's direction, not the window's: about half the
+  window's rotation off, 1 deg on the simulated indoor dt = 4 windows); compared
   with ``inv(T_w_c(t0)) T_w_c(t1)`` of the GT poses (``davis/left/pose``, MVSEC's loop-closed trajectory,
   not the LOAM ``odometry``: over one window the two agree up to the odometry's local drift; interpolated,
   :func:`eval.metrics.pose_at`):
@@ -118,6 +121,7 @@ from cmax.atomic import atomic_path, temp_prefix, write_text_atomic
 from cmax.events import EventsError
 from cmax.mvsec import MvsecData, MvsecFormatError
 from cmax.result_file import ResultFileError, inverse_depth_is_metric, read_result, read_window_flow
+from cmax.se3 import twist_to_pose
 from cmax.stereo import NO_MOTION_DEPTH
 from eval.flow_gt import FlowGTError, propagate_flow_gt
 from eval.metrics import (
@@ -272,12 +276,6 @@ def match_frame_windows(frame_ts, t0_s, t1_s, dt: int, tol_s: float = 1e-6) -> t
         elif i1[k] - i0[k] != dt:
             problems.append(f"{where} spans frames {i0[k]} -> {i1[k]} (dt = {i1[k] - i0[k]}), not dt = {dt}")
     return i0, problems
-
-
-def _rotvec_to_matrix(rv: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    return Rotation.from_rotvec(np.asarray(rv, dtype=np.float64)).as_matrix()
 
 
 # ------------------------------------------------------------------------------------------ inputs
@@ -734,12 +732,12 @@ def _evaluate_egomotion(inp: _Inputs, ks: list[int]) -> dict | None:
         rel = relative_pose(T0, T1)
         if not np.all(np.isfinite(rel)):
             continue  # no GT pose there (NaN in the GT file)
-        r_pred.append(_rotvec_to_matrix(wk * (t1 - t0)))
+        rot, step = twist_to_pose(wk, np.zeros(3) if vk is None else vk, t1 - t0)
+        r_pred.append(rot)
         r_gt.append(rel[:3, :3])
         used.append(k)
         # the translation direction is defined only where both translations are nonzero (a zero-velocity
         # prediction, or a camera that only rotates); the rotation is scored either way
-        step = np.zeros(3) if vk is None else vk * (t1 - t0)
         if np.linalg.norm(step) > 0 and np.linalg.norm(rel[:3, 3]) > 0:
             t_pred.append(step)
             t_gt.append(rel[:3, 3])

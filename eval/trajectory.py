@@ -2,8 +2,9 @@
 network (the paper's Fig. "Estimated trajectory ... by concatenating egomotion predictions").
 
 A result file (:mod:`cmax.result_file`) with ``angular_velocity_rad_per_s`` (K, 3) and
-``linear_velocity`` (K, 3) gives each window's relative pose ``R = exp(hat(w) (t1 - t0))``,
-``t = v (t1 - t0)`` (the convention of :mod:`eval.evaluate`). :func:`trajectory_from_result` chains the
+``linear_velocity`` (K, 3) gives each window's relative pose, the SE(3) exponential of the constant
+body velocities over the window (:func:`cmax.se3.twist_to_pose`, as :mod:`eval.evaluate` scores it).
+:func:`trajectory_from_result` chains the
 windows that follow each other (a window starting where the previous one ended, within ``tol_s``;
 overlapping windows are skipped; after a gap or a flagged window the chain restarts from the GT pose)
 from the GT pose at the first window's start. A window the solver found no motion in (``no_motion``,
@@ -30,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from cmax.result_file import read_result
+from cmax.se3 import twist_to_pose
 from cmax.stereo import NO_MOTION_DEPTH
 from eval.figures import FigureError, save_figure_png
 from eval.metrics import pose_at, relative_pose
@@ -42,12 +44,6 @@ __all__ = ["STILL_STATUSES", "compare_trajectories", "result_trajectories", "sav
 STILL_STATUSES = ("no_motion", NO_MOTION_DEPTH)
 
 _SCALES = ("metric", "gt")
-
-
-def _rotvec_to_matrix(rv: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    return Rotation.from_rotvec(np.asarray(rv, dtype=np.float64)).as_matrix()
 
 
 def trajectory_from_result(result_path: str | os.PathLike, gt_path: str | os.PathLike, scale: str = "metric",
@@ -98,8 +94,7 @@ def trajectory_from_result(result_path: str | os.PathLike, gt_path: str | os.Pat
             est_xyz.append(T_est[:3, 3].copy())
             ts.append(t0)
         step = np.eye(4)
-        step[:3, :3] = _rotvec_to_matrix(w_k * (t1 - t0))
-        t = v_k * (t1 - t0)
+        step[:3, :3], t = twist_to_pose(w_k, v_k, t1 - t0)
         if scale == "gt":
             n = np.linalg.norm(t)
             t = t / n * np.linalg.norm(relative_pose(T0, T1)[:3, 3]) if n > 0 else np.zeros(3)

@@ -19,8 +19,9 @@ Windows and network input: as :mod:`learned.predict` (grayscale frame ``i`` to `
   ``(B - 1) / (t_N - t_0)``;
 * ``angular_velocity_rad_per_s`` (3,) and ``linear_velocity`` (3,) [m/s]: the camera's relative pose
   over the input span (``R_rel = R^T``, ``t_rel = -R^T T``,
-  :func:`learned.egodepth_geometry.pose_to_relative_motion`) divided by ``t_N - t_0``: the log map of
-  ``R_rel`` and ``t_rel``, which :mod:`eval.evaluate` turns back into the window's relative pose;
+  :func:`learned.egodepth_geometry.pose_to_relative_motion`) as constant body velocities over
+  ``t_N - t_0``: the SE(3) log of ``(R_rel, t_rel)`` (:func:`cmax.se3.pose_to_twist`), which
+  :mod:`eval.evaluate` turns back into that relative pose (before 2026-12-15 ``t_rel / (t_N - t_0)``);
 * extras ``pose_euler_rad``, ``pose_translation_m`` (the network's raw output), ``input_t0_s``,
   ``input_t1_s``, ``input_num_events``.
 
@@ -39,8 +40,9 @@ import torch
 from cmax.camera import CameraError, PinholeCamera
 from cmax.mvsec import MvsecData
 from cmax.result_file import WindowRecord
+from cmax.se3 import pose_to_twist
 
-from .egodepth_geometry import flow_from_disparity_pose, pose_to_relative_motion, rotation_matrix_to_rotvec
+from .egodepth_geometry import flow_from_disparity_pose, pose_to_relative_motion
 from .predict import (
     check_predict_args,
     file_sha256,
@@ -206,8 +208,8 @@ def predict_egodepth(checkpoint: str | os.PathLike, data_file: str | os.PathLike
                     flow = (uv * (bins - 1) / (tn1 - tn0)).astype(np.float32)
                     r_rel, t_rel = pose_to_relative_motion(pose)
                     span = tn1 - tn0
-                    extras["angular_velocity_rad_per_s"] = rotation_matrix_to_rotvec(r_rel)[0] / span
-                    extras["linear_velocity"] = t_rel[0] / span
+                    w_rel, v_rel = pose_to_twist(r_rel[0], t_rel[0], span)
+                    extras["angular_velocity_rad_per_s"], extras["linear_velocity"] = w_rel, v_rel
                     if grid is not None:  # (beyond the rectified image, the rotation's own field)
                         flow = grid.rotating_flow(flow, cam, extras["angular_velocity_rad_per_s"])
                         disp = torch.from_numpy(grid.field(disp.numpy()))

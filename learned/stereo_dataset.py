@@ -27,8 +27,8 @@ which the monocular solve found no motion, has the matched depth all the same an
 :func:`learned.egodepth_loss.disparity_teacher_loss`. Where the teacher file also holds the solver's
 metric motion (``angular_velocity_rad_per_s``, ``linear_velocity`` [m/s], as every stereo solve writes),
 the sample holds ``teacher_pose`` (6,) float32 too: that motion over the sample's span ``t1 - t0`` in the
-network's terms (:func:`learned.egodepth_geometry.relative_motion_to_pose` of ``exp(w (t1 - t0))`` and
-``v (t1 - t0)``), NaN for a window the solver flagged (``no_motion_depth`` included). Used by
+network's terms (:func:`learned.egodepth_geometry.relative_motion_to_pose` of the relative pose
+:func:`cmax.se3.twist_to_pose` gives), NaN for a window the solver flagged (``no_motion_depth`` included). Used by
 :func:`learned.egodepth_loss.pose_teacher_loss`.
 
 Checks (errors name the file and the key): the right camera absent (group ``davis/right``) or without
@@ -48,12 +48,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from scipy.spatial.transform import Rotation
 from torch.utils.data import Dataset
 
 from cmax.camera import CameraError, PinholeCamera
 from cmax.mvsec import MvsecData, MvsecFormatError
 from cmax.result_file import ResultFileError, inverse_depth_is_metric, read_result, read_window_array
+from cmax.se3 import twist_to_pose
 from cmax.stereo import NO_MOTION_DEPTH
 from cmax.stereo_sync import SYNC_TOLERANCE_S, check_stereo_sync, event_span
 
@@ -327,8 +327,8 @@ class StereoEventWindowDataset(Dataset):
                 pose = np.full(6, np.nan)
                 if self._teacher_moved[f][k] and np.all(np.isfinite(motion[k])):
                     span = t1 - t0
-                    rot = Rotation.from_rotvec(motion[k, :3] * span).as_matrix()
-                    pose = relative_motion_to_pose(rot[None], motion[k, 3:][None] * span)[0]
+                    rot, trans = twist_to_pose(motion[k, :3], motion[k, 3:], span)
+                    pose = relative_motion_to_pose(rot[None], trans[None])[0]
                 extra["teacher_pose"] = torch.from_numpy(pose.astype(np.float32))
         return {
             **extra,

@@ -13,6 +13,7 @@ from scipy.spatial.transform import Rotation
 import eval.evaluate as ev_mod
 from cmax.mvsec import MvsecData, write_mvsec_data
 from cmax.result_file import RELATIVE_INVERSE_DEPTH_UNIT, SolveResult, write_result
+from cmax.se3 import pose_to_twist, twist_to_pose
 from eval.evaluate import (
     ALIGNED_DEPTH_CAP_M,
     EvaluationError,
@@ -458,10 +459,11 @@ def test_a_ctrl_c_during_the_figure_renames_waits_for_them(seq, tmp_path, monkey
 # ------------------------------------------------------------------------------------- depth, egomotion
 
 def body_velocities(windows):
-    """Per window: camera-frame angular and linear velocity of gt_pose (exact relative motion)."""
-    w = np.tile(OMEGA, (len(windows), 1))  # rotation about z: body rate = world rate
-    v = np.stack([Rotation.from_rotvec(OMEGA * (t0 - T_START)).as_matrix().T @ VEL for t0, *_ in windows])
-    return w, v
+    """Per window: the constant body velocities (w, v) whose SE(3) exponential over the window is gt_pose's
+    relative pose (``cmax.se3.pose_to_twist``: what ``cmax evaluate`` scores a result's velocities as)."""
+    rel = np.stack([relative_pose(gt_pose(t0), gt_pose(t1)) for t0, t1, *_ in windows])
+    twists = [pose_to_twist(r[:3, :3], r[:3, 3], t1 - t0) for r, (t0, t1, *_) in zip(rel, windows, strict=True)]
+    return np.stack([tw[0] for tw in twists]), np.stack([tw[1] for tw in twists])
 
 
 def test_egomotion_hook(seq, tmp_path):
@@ -474,6 +476,17 @@ def test_egomotion_hook(seq, tmp_path):
     e = m["egomotion"]
     assert e["arre_rad"] < 1e-6 and e["arpe_deg"] < 1e-4 and e["arre_norm"] == "angle"
     assert e["n_windows"] == 16
+    np.testing.assert_allclose(w, np.tile(OMEGA, (len(windows), 1)), rtol=1e-9)  # rotation about z: body = world
+    # the camera's velocity at each window's start, the chord's direction before 2026-12-15, is about half the
+    # window's rotation off the window's translation: the exponential's V turns it
+    v_start = np.stack([Rotation.from_rotvec(OMEGA * (t0 - T_START)).as_matrix().T @ VEL for t0, *_ in windows])
+    p_start = make_pred(tmp_path / "p0.h5", seq["data"], 1, lambda k, t0, t1: V,
+                        extras={"angular_velocity_rad_per_s": w, "linear_velocity": v_start})
+    e0 = run(seq, p_start, tmp_path / "out0")["egomotion"]
+    chord = [twist_to_pose(wk, vk, t1 - t0)[1] for wk, vk, (t0, t1, *_) in zip(w, v_start, windows, strict=True)]
+    steps = np.array([relative_pose(gt_pose(t0), gt_pose(t1))[:3, 3] for t0, t1, *_ in windows])
+    assert e0["arpe_deg"] == pytest.approx(arpe_deg(np.array(chord), steps), rel=1e-6)
+    assert 0.3 < e0["arpe_deg"] < 0.5 * np.degrees(np.linalg.norm(OMEGA) * 0.04)
     assert "figures/trajectory.png" in m["figures"]
     assert (tmp_path / "out" / "figures" / "trajectory.png").read_bytes()[:8] == PNG
     # doubled rotation rate: ARRE = mean |omega| (t1 - t0)
@@ -505,7 +518,9 @@ def test_egomotion_hook(seq, tmp_path):
     with MvsecGT(seq["gt"]) as g:
         pts, poses = g.pose_ts, g.poses()
     t_gt = [relative_pose(pose_at(pts, poses, t0), pose_at(pts, poses, t1))[:3, 3] for t0, t1, *_ in windows]
-    assert e4["arpe_deg"] == pytest.approx(arpe_deg((v4 + 0.1 * (v4 != 0))[1::2], np.array(t_gt)[1::2]))
+    steps4 = [twist_to_pose(2 * wk, vk, t1 - t0)[1]
+              for wk, vk, (t0, t1, *_) in zip(w, v4 + 0.1 * (v4 != 0), windows, strict=True)]
+    assert e4["arpe_deg"] == pytest.approx(arpe_deg(np.array(steps4)[1::2], np.array(t_gt)[1::2]))
     assert e4["arpe_deg"] > 0.1
     pred5 = make_pred(tmp_path / "p5.h5", seq["data"], 1, lambda k, t0, t1: V,
                       extras={"angular_velocity_rad_per_s": 2 * w, "linear_velocity": 0.0 * v})

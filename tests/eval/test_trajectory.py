@@ -6,10 +6,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
 
 from cmax.mvsec import MvsecData
 from cmax.result_file import ResultWriter, WindowRecord
+from cmax.se3 import pose_to_twist
 from eval.metrics import pose_at, relative_pose
 from eval.mvsec_gt import MvsecGT
 from eval.trajectory import compare_trajectories, trajectory_from_result
@@ -34,8 +34,9 @@ def _gt_result(seq, path, v_scale=1.0, flag=(), w_noise=0.0, keys=("angular_velo
     with ResultWriter(path, len(windows), size, {"method": "test", **(attrs or {})}, specs) as w:
         for k, (t0, t1, e0, e1) in enumerate(windows):
             rel = relative_pose(pose_at(pts, poses, t0), pose_at(pts, poses, t1))
-            extras = {"angular_velocity_rad_per_s": Rotation.from_matrix(rel[:3, :3]).as_rotvec() / (t1 - t0)
-                      + w_noise * rng.normal(size=3), "linear_velocity": v_scale * rel[:3, 3] / (t1 - t0)}
+            w_k, v_k = pose_to_twist(rel[:3, :3], rel[:3, 3], t1 - t0)  # the GT as constant body velocities
+            extras = {"angular_velocity_rad_per_s": w_k + w_noise * rng.normal(size=3),
+                      "linear_velocity": v_scale * v_k}
             w.write(k, WindowRecord(t0, t1, np.zeros((2, *size), np.float32), np.nan, np.nan, 0.0, 0, e1 - e0,
                                     flag_status if k in flag else "ok", e0, e1,
                                     {key: extras[key] for key in keys}))

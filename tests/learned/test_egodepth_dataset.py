@@ -204,7 +204,8 @@ def test_depth_teacher_follows_the_crop_and_skips_flagged_windows(seq, tmp_path)
 
 def test_pose_teacher_is_the_solvers_motion_over_the_sample_span(seq, tmp_path):
     from cmax.result_file import read_result
-    from learned.egodepth_geometry import pose_to_relative_motion, rotation_matrix_to_rotvec
+    from cmax.se3 import pose_to_twist
+    from learned.egodepth_geometry import pose_to_relative_motion
 
     paths, _, _ = seq
     teacher, _, _ = depth_teacher_file(paths, tmp_path, 800)
@@ -220,8 +221,9 @@ def test_pose_teacher_is_the_solvers_motion_over_the_sample_span(seq, tmp_path):
             continue
         span = s["left"]["t1_s"] - s["left"]["t0_s"]
         r_rel, t_rel = pose_to_relative_motion(got[None].astype(np.float64))
-        np.testing.assert_allclose(rotation_matrix_to_rotvec(r_rel)[0] / span, w[i], rtol=1e-4, atol=1e-5)
-        np.testing.assert_allclose(t_rel[0] / span, v[i], rtol=1e-4, atol=1e-5)
+        w_rel, v_rel = pose_to_twist(r_rel[0], t_rel[0], span)  # the relative pose of the constant velocities
+        np.testing.assert_allclose(w_rel, w[i], rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(v_rel, v[i], rtol=1e-4, atol=1e-5)
     assert collate_stereo_windows([ds[0], ds[2]])["teacher_pose"].shape == (2, 6)
     # a window the camera barely moves in, with the stereo solver's matched depth: a depth teacher, no pose
     import dataclasses

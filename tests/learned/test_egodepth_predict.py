@@ -11,6 +11,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from cmax.result_file import read_result
+from cmax.se3 import twist_to_pose
 from eval.evaluate import evaluate_flow
 from learned.predict_egodepth import predict_egodepth
 from learned.train_egodepth import EgoDepthConfig, train_egodepth
@@ -46,10 +47,11 @@ def test_result_is_consistent_and_scored_by_evaluate(trained, tmp_path):
     span = res.extras["input_t1_s"][k] - res.extras["input_t0_s"][k]
     eul, trans = res.extras["pose_euler_rad"][k], res.extras["pose_translation_m"][k]
     r = Rotation.from_euler("xyz", eul).as_matrix()
-    # the camera's velocities give back the network's pose (R_rel = R^T, t_rel = -R^T T)
-    r_rel = Rotation.from_rotvec(res.extras["angular_velocity_rad_per_s"][k] * span).as_matrix()
+    # the camera's velocities give back the network's pose (R_rel = R^T, t_rel = -R^T T) as cmax evaluate
+    # reads them: their SE(3) exponential over the span
+    r_rel, t_rel = twist_to_pose(res.extras["angular_velocity_rad_per_s"][k], res.extras["linear_velocity"][k], span)
     np.testing.assert_allclose(r_rel, r.T, atol=1e-9)
-    np.testing.assert_allclose(res.extras["linear_velocity"][k] * span, -r.T @ trans, atol=1e-9)
+    np.testing.assert_allclose(t_rel, -r.T @ trans, atol=1e-9)
     # the flow is the reprojection of the written depth with that pose, at a few pixels, by hand
     depth = res.extras["depth_m"][k].astype(np.float64)
     for y, x in ((0, 0), (30, 40), (64, 85), (10, 70)):

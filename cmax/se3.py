@@ -1,0 +1,97 @@
+"""A window's relative pose from the constant camera velocities the solvers estimate, and back.
+
+Every egomotion result holds ``angular_velocity_rad_per_s`` ``w`` and ``linear_velocity`` ``v``: the
+camera's velocities **in its own (moving) frame**, constant over the window. That is the motion the
+solvers model: the rigid motion field ``B(x) w + rho(x) A(x) v`` at each event's pixel is the field of
+that body velocity at any time of the window. The camera's pose at the window's end, in its frame at the
+start, is then the SE(3) exponential of the twist times the window's length ``dt``:
+
+* ``R = exp(hat(w) dt)`` (Rodrigues);
+* ``t = V(w dt) v dt``, ``V(phi) = I + (1 - cos a) / a^2 hat(phi) + (a - sin a) / a^3 hat(phi)^2``,
+  ``a = |phi|``.
+
+``t`` is not ``v dt``: a camera turning while it moves ends up along its velocity turned by about half
+the window's rotation. At 2 deg of rotation per window (the simulated indoor_flying dt = 4 windows) the two
+directions differ by 1 deg, a third of issue 4's 3 deg ARPE target. ``cmax evaluate``, the trajectories and
+the egodepth network's teacher poses use :func:`twist_to_pose`; the network, which predicts a relative
+pose, writes its log (:func:`pose_to_twist`), so that a result's velocities always mean the same motion.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["pose_to_twist", "twist_to_pose"]
+
+
+def _hat(phi: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) skew matrices of (..., 3) vectors."""
+    z = np.zeros(phi.shape[:-1])
+    x, y, w = phi[..., 0], phi[..., 1], phi[..., 2]
+    return np.stack([np.stack([z, -w, y], -1), np.stack([w, z, -x], -1), np.stack([-y, x, z], -1)], -2)
+
+
+def _coefficients(phi: np.ndarray):
+    """``sin a / a``, ``(1 - cos a) / a^2``, ``(a - sin a) / a^3`` of ``a = |phi|`` (..., each), by their
+    series below 1e-4 rad, where the closed forms lose their digits."""
+    a2 = np.sum(phi * phi, axis=-1)
+    a = np.sqrt(a2)
+    small = a < 1e-4
+    safe = np.where(small, 1.0, a)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        c0 = np.where(small, 1.0 - a2 / 6.0, np.sin(safe) / safe)
+        c1 = np.where(small, 0.5 - a2 / 24.0, (1.0 - np.cos(safe)) / safe**2)
+        c2 = np.where(small, 1.0 / 6.0 - a2 / 120.0, (safe - np.sin(safe)) / safe**3)
+    return c0, c1, c2
+
+
+def _checked(name: str, value, dt: float, positive: bool) -> np.ndarray:
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.shape[-1:] != (3,):
+        raise ValueError(f"{name} must have shape (..., 3), got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} holds NaN/inf")
+    if not (np.isfinite(dt) and (dt > 0 if positive else dt >= 0)):
+        raise ValueError(f"dt must be a {'positive' if positive else 'non-negative'} number of seconds, got {dt}")
+    return arr
+
+
+def twist_to_pose(w, v, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(R (..., 3, 3), t (..., 3))``: the pose after ``dt`` seconds (>= 0; 0 gives the identity), in the
+    start's camera frame, of a camera moving at the constant body velocities ``w`` (rad/s) and ``v`` (..., 3
+    each; any unit, ``t`` has it times seconds) (module docstring)."""
+    dt = float(dt)
+    phi = _checked("w", w, dt, False) * dt
+    step = _checked("v", v, dt, False) * dt
+    k = _hat(phi)
+    k2 = k @ k
+    c0, c1, c2 = _coefficients(phi)
+    eye = np.eye(3)
+    rot = eye + c0[..., None, None] * k + c1[..., None, None] * k2
+    vmat = eye + c1[..., None, None] * k + c2[..., None, None] * k2
+    return rot, np.einsum("...ij,...j->...i", vmat, step)
+
+
+def pose_to_twist(rot, t, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(w, v)`` (..., 3 each; rad/s and ``t``'s unit per second): the constant body velocities whose
+    :func:`twist_to_pose` over ``dt`` is the relative pose ``(rot (..., 3, 3), t (..., 3))`` (rotation
+    angles below pi)."""
+    dt = float(dt)
+    t = _checked("t", t, dt, True)
+    m = np.asarray(rot, dtype=np.float64)
+    if m.shape[-2:] != (3, 3) or m.shape[:-2] != t.shape[:-1]:
+        raise ValueError(f"rot must have shape {t.shape[:-1] + (3, 3)} (t's batch), got {m.shape}")
+    if not np.all(np.isfinite(m)):
+        raise ValueError("rot holds NaN/inf")
+    cos = np.clip((np.trace(m, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
+    angle = np.arccos(cos)
+    vee = 0.5 * np.stack([m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]], -1)
+    sin = np.sin(angle)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        scale = np.where(angle < 1e-8, 1.0, angle / np.where(angle < 1e-8, 1.0, sin))
+    phi = vee * scale[..., None]
+    k = _hat(phi)
+    _, c1, c2 = _coefficients(phi)
+    vmat = np.eye(3) + c1[..., None, None] * k + c2[..., None, None] * (k @ k)
+    step = np.linalg.solve(vmat, t[..., None])[..., 0]
+    return phi / dt, step / dt

@@ -1,0 +1,85 @@
+"""cmax.se3: the relative pose of constant body velocities, against a naive matrix exponential."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.linalg import expm
+
+from cmax.se3 import pose_to_twist, twist_to_pose
+
+
+def naive_pose(w, v, dt):
+    """expm of the 4 x 4 twist matrix: the pose of a camera at constant body velocities (dT/dt = T xi^)."""
+    xi = np.zeros((4, 4))
+    xi[:3, :3] = [[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]]
+    xi[:3, 3] = v
+    T = expm(xi * dt)
+    return T[:3, :3], T[:3, 3]
+
+
+def stepped_pose(w, v, dt, n=20000):
+    """The same by composing n small steps of the body motion (first order each): an independent check."""
+    T = np.eye(4)
+    h = dt / n
+    for _ in range(n):
+        step = np.eye(4)
+        step[:3, :3] += h * np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+        step[:3, 3] = h * np.asarray(v)
+        T = T @ step
+    return T[:3, :3], T[:3, 3]
+
+
+@pytest.mark.parametrize("scale", [0.0, 1e-9, 1e-5, 1e-4, 2e-4, 0.05, 1.0, 2.5])
+def test_twist_to_pose_matches_the_matrix_exponential(scale):
+    rng = np.random.default_rng(int(scale * 1e6) % 1000)
+    for _ in range(5):
+        w = rng.normal(size=3)
+        w *= scale / max(np.linalg.norm(w), 1e-300) / 0.04
+        v = rng.normal(size=3) * 3.0
+        R, t = twist_to_pose(w, v, 0.04)
+        R0, t0 = naive_pose(w, v, 0.04)
+        np.testing.assert_allclose(R, R0, atol=1e-13)
+        np.testing.assert_allclose(t, t0, atol=1e-13 * (1 + np.linalg.norm(v)))
+
+
+def test_the_translation_turns_by_about_half_the_rotation():
+    w, v, dt = np.array([0.0, 0.8, 0.0]), np.array([0.0, 0.0, 2.0]), 0.125  # yaw while going forward
+    R, t = twist_to_pose(w, v, dt)
+    Rs, ts = stepped_pose(w, v, dt)
+    np.testing.assert_allclose(R, Rs, atol=1e-5)
+    np.testing.assert_allclose(t, ts, atol=1e-5)
+    turn = np.degrees(np.arccos(t @ v / np.linalg.norm(t) / np.linalg.norm(v)))
+    assert turn == pytest.approx(np.degrees(0.8 * dt) / 2, rel=1e-3)  # 2.86 deg of the window's 5.73
+
+
+def test_pose_to_twist_inverts_it_in_batches():
+    rng = np.random.default_rng(3)
+    w = rng.normal(size=(7, 2, 3)) * 4.0
+    w[0, 0] = 0.0
+    w[1, 1] *= 1e-7
+    v = rng.normal(size=(7, 2, 3))
+    R, t = twist_to_pose(w, v, 0.1)
+    assert R.shape == (7, 2, 3, 3) and t.shape == (7, 2, 3)
+    np.testing.assert_allclose(np.einsum("...ji,...jk->...ik", R, R), np.broadcast_to(np.eye(3), R.shape), atol=1e-12)
+    w2, v2 = pose_to_twist(R, t, 0.1)
+    np.testing.assert_allclose(w2, w, atol=1e-9)
+    np.testing.assert_allclose(v2, v, atol=1e-9)
+    R0, t0 = twist_to_pose(np.zeros(3), [1.0, 2.0, 3.0], 0.0)  # a zero-length window: the identity
+    np.testing.assert_array_equal(R0, np.eye(3))
+    np.testing.assert_array_equal(t0, np.zeros(3))
+
+
+def test_bad_input_is_named():
+    with pytest.raises(ValueError, match=r"w must have shape \(\.\.\., 3\)"):
+        twist_to_pose(np.zeros(2), np.zeros(3), 0.1)
+    with pytest.raises(ValueError, match="v holds NaN/inf"):
+        twist_to_pose(np.zeros(3), [np.nan, 0, 0], 0.1)
+    with pytest.raises(ValueError, match="dt must be a non-negative"):
+        twist_to_pose(np.zeros(3), np.zeros(3), -1.0)
+    with pytest.raises(ValueError, match="dt must be a positive"):
+        pose_to_twist(np.eye(3), np.zeros(3), 0.0)
+    with pytest.raises(ValueError, match=r"rot must have shape \(2, 3, 3\)"):
+        pose_to_twist(np.eye(3), np.zeros((2, 3)), 0.1)
+    with pytest.raises(ValueError, match="rot holds NaN/inf"):
+        pose_to_twist(np.full((3, 3), np.inf), np.zeros(3), 0.1)
