@@ -58,7 +58,8 @@ class Events:
         sensor_size: (height, width) of the sensor, or None when unknown.
 
     Build one with :func:`from_arrays` (or the other converters), which validate the data; the
-    dataclass constructor itself validates too.
+    dataclass constructor itself validates too, and keeps ``sensor_size`` as two Python ints. The arrays
+    are not copied: the constructor marks the ones given read-only.
     """
 
     x: np.ndarray
@@ -68,6 +69,7 @@ class Events:
     sensor_size: tuple[int, int] | None = None
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "sensor_size", _sensor_size(self.sensor_size))
         _validate(self.x, self.y, self.t, self.p, self.sensor_size)
         for name in ("x", "y", "t", "p"):
             arr = getattr(self, name)
@@ -196,10 +198,8 @@ def _validate(x, y, t, p, sensor_size) -> None:
         first = int(np.argmax(np.diff(t) < 0))
         raise EventValuesError(f"timestamps are not sorted: t[{first}]={float(t[first])!r} > "
                                f"t[{first + 1}]={float(t[first + 1])!r}")
-    if sensor_size is not None:
-        if (len(sensor_size) != 2 or int(sensor_size[0]) < 1 or int(sensor_size[1]) < 1):
-            raise EventsError(f"sensor_size must be (height, width) with positive entries, got {sensor_size}")
-        h, w = int(sensor_size[0]), int(sensor_size[1])
+    if sensor_size is not None:  # already two positive ints (_sensor_size)
+        h, w = sensor_size
         if n:
             if _off_sensor(x, y, h, w):
                 raise EventsError(
@@ -350,9 +350,10 @@ def load_npz(path: str | Path, sensor_size: tuple[int, int] | None = None, *,
             arrays = {k: data[k] for k in "txyp"}
             if sensor_size is None:
                 if "sensor_size" in data.files:
-                    sensor_size = tuple(int(v) for v in data["sensor_size"])
+                    sensor_size = _npz_sensor_size(path, "the sensor_size entry", data["sensor_size"])
                 elif "height" in data.files and "width" in data.files:
-                    sensor_size = (int(data["height"]), int(data["width"]))
+                    sensor_size = _npz_sensor_size(path, "the height and width entries",
+                                                   np.concatenate([np.ravel(data["height"]), np.ravel(data["width"])]))
     except EventsError:
         raise
     except Exception as exc:  # zipfile.BadZipFile, EOFError, ValueError, ...
@@ -362,6 +363,20 @@ def load_npz(path: str | Path, sensor_size: tuple[int, int] | None = None, *,
                            time_unit=time_unit)
     except EventsError as exc:
         raise EventsError(f"{path}: {exc}") from exc
+
+
+def _npz_sensor_size(path: Path, what: str, value: np.ndarray) -> tuple[int, int]:
+    """The (height, width) a :func:`load_npz` file states in ``what``: two positive whole numbers (not truncated,
+    no strings or bools), else an :class:`EventsError` naming the file."""
+    a = np.asarray(value)
+    if a.shape == (2,) and a.dtype != np.bool_ and np.issubdtype(a.dtype, np.number):
+        try:
+            return _sensor_size(a)
+        except EventsError:
+            pass
+    shown = repr(a.tolist()) if a.size <= 6 else f"an array of shape {a.shape}"
+    raise EventsError(f"{path}: {what} must give the sensor's (height, width) as two positive integers, got "
+                      f"{shown} ({a.dtype})")
 
 
 def distinct_pixels(events: Events, width: int, enough: int) -> int:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -129,6 +130,24 @@ def test_npz_round_trip(tmp_path):
     assert E.load_npz(path2).sensor_size == (20, 30)
     assert E.load_npz(path2, sensor_size=(25, 35)).sensor_size == (25, 35)
     np.testing.assert_array_equal(E.load_npz(path2).t, t)
+
+
+@pytest.mark.parametrize("entries", [
+    {"sensor_size": np.array("abc")}, {"sensor_size": np.array([20, 30, 3])},
+    {"sensor_size": np.array([[20, 30], [1, 1]])}, {"sensor_size": np.array([np.nan, 30.0])},
+    {"sensor_size": np.array([20.5, 30.0])}, {"sensor_size": np.array(["20", "30"])},
+    {"height": np.array(20.5), "width": np.array(30)}, {"height": np.array([20, 1]), "width": np.array(30)},
+])
+def test_npz_malformed_sensor_size(tmp_path, entries):
+    # a TypeError / NaN conversion message, or a silent truncation of 20.5, before
+    x, y, t, p = _arrays()
+    path = tmp_path / "ev.npz"
+    np.savez(path, t=t, x=x, y=y, p=p, **entries)
+    which = "sensor_size entry" if "sensor_size" in entries else "height and width entries"
+    with pytest.raises(EventsError, match=rf"^{re.escape(str(path))}: the {which} must give the sensor's "
+                                          r"\(height, width\) as two positive integers"):
+        E.load_npz(path)
+    assert E.load_npz(path, sensor_size=(20, 30)).sensor_size == (20, 30)  # an explicit size wins
 
 
 def test_bundled_davis346_sample():
@@ -278,6 +297,18 @@ def test_bad_sensor_size():
         with pytest.raises(EventsError, match="sensor_size"):
             E.from_arrays(x, y, t, p, sensor_size=bad)
     assert E.from_arrays(x, y, t, p, sensor_size=(60.0, np.int64(80))).sensor_size == (60, 80)
+
+
+def test_constructor_checks_sensor_size():
+    # Events(...) itself, not only from_arrays: a fractional size was stored as given before
+    x, y, t, p = _arrays()
+    x, y, p = x.astype(np.float32), y.astype(np.float32), p.astype(np.int8)
+    for bad in ((260.5, 346), (0, 346), (-1, 346), (260, 346, 3), (float("nan"), 346), ("a", 3), 5):
+        with pytest.raises(EventsError, match="sensor_size must be .height, width., two positive integers"):
+            Events(x, y, t, p, bad)
+    ev = Events(x, y, t, p, (260.0, np.int64(346)))
+    assert ev.sensor_size == (260, 346) and all(type(v) is int for v in ev.sensor_size)
+    assert ev.x is x  # the arrays are not copied
 
 
 @pytest.mark.parametrize("pol", [[0, 2, 0, 2], [-1, 0, 1, 1], [1, 1, 3, 1], [0.5, 1, 1, 1]])
