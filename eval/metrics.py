@@ -289,11 +289,31 @@ def _finite_nonempty(pred: np.ndarray, gt: np.ndarray, what: str) -> None:
         raise MetricsError(f"{what} hold NaN/inf ({bad[0]} predicted values, {bad[1]} GT)")
 
 
+# how far arre_rad lets a rotation be from one: max |R^T R - I| and |det R - 1| (float32 poses are off by
+# about 1e-7)
+_ROTATION_TOL = 1e-4
+
+
+def _check_rotations(name: str, R: np.ndarray) -> None:
+    """A :class:`MetricsError` naming ``name`` unless every (3, 3) of ``R`` is orthonormal with det +1 within
+    ``_ROTATION_TOL`` (a scaled or reflected matrix has no rotation angle)."""
+    Rs = R.reshape(-1, 3, 3)
+    off = np.abs(np.swapaxes(Rs, -1, -2) @ Rs - np.eye(3)).max(axis=(-2, -1))
+    det = np.linalg.det(Rs)
+    bad = (off > _ROTATION_TOL) | (np.abs(det - 1.0) > _ROTATION_TOL)
+    if np.any(bad):
+        i = int(np.argmax(bad))
+        where = f"[{i}]" if R.ndim == 3 else ""
+        raise MetricsError(f"{name}: {int(bad.sum())} of {bad.size} matrices are not rotations (orthonormal with "
+                           f"det +1, within {_ROTATION_TOL:g}): {name}{where} has max |R^T R - I| = {off[i]:.3g}, "
+                           f"det = {det[i]:.6g}")
+
+
 def arre_rad(R_pred, R_gt, norm: str = "angle") -> float:
     """Average relative rotation error ``mean ||logm(R_pred^T R_gt)||`` in radians.
 
     Args:
-        R_pred, R_gt: (3, 3) or (N, 3, 3) rotations of the relative poses.
+        R_pred, R_gt: (3, 3) or (N, 3, 3) rotations of the relative poses (orthonormal with det +1, within 1e-4).
         norm: "angle" (theta, the rotation angle of ``R_pred^T R_gt``) or "frobenius"
             (``||logm||_F = sqrt(2) theta``).
     """
@@ -302,6 +322,8 @@ def arre_rad(R_pred, R_gt, norm: str = "angle") -> float:
     if rp.shape != rg.shape or rp.shape[-2:] != (3, 3) or rp.ndim not in (2, 3):
         raise MetricsError(f"rotations must be matching (3, 3) or (N, 3, 3), got {rp.shape} and {rg.shape}")
     _finite_nonempty(rp, rg, "rotations")
+    _check_rotations("R_pred", rp)
+    _check_rotations("R_gt", rg)
     theta = rotation_angle_rad(np.swapaxes(rp, -1, -2) @ rg)
     if norm == "angle":
         return float(np.mean(theta))

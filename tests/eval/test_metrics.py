@@ -303,6 +303,18 @@ def test_arre_known_angle_both_norms():
         arre_rad(np.eye(3), np.stack([np.eye(3)]))
 
 
+def test_arre_refuses_non_rotations():
+    R = rot([1, 2, 3], 0.3)
+    reflect = np.diag([1.0, 1.0, -1.0])
+    for bad, what in ((2 * R, "R_pred"), (reflect, "R_pred"), (R + 1e-3, "R_pred"), (np.zeros((3, 3)), "R_pred")):
+        with pytest.raises(MetricsError, match=rf"^{what}: 1 of 1 matrices are not rotations"):
+            arre_rad(bad, R)
+    with pytest.raises(MetricsError, match=r"^R_gt: 1 of 2 matrices are not rotations .*R_gt\[1\] has .*det = -1"):
+        arre_rad(np.stack([R, R]), np.stack([R, reflect]))
+    # float32 rounding of a rotation (and of an interpolated GT pose) is no error
+    assert arre_rad(R.astype(np.float32), R) == pytest.approx(0.0, abs=1e-6)
+
+
 def test_event_count_image_bad_input():
     assert event_count_image([0.4, 1.6, np.nan, 99], [0, 0, 0, 0], (2, 3)).tolist() == [[1, 0, 1], [0, 0, 0]]
     with pytest.raises(MetricsError, match="1-D arrays of one length"):
