@@ -198,3 +198,25 @@ def test_timestamp_images_bad_shape_and_eps():
         timestamp_images(*ev, (4, 5), eps=-1.0)
     s1, t_img = timestamp_images(*ev, (4, 5), eps=0.0)  # the paper's T: no NaN where no event landed
     assert np.all(np.isfinite(t_img)) and np.all(t_img[s1 == 0] == 0) and (s1 == 0).any()
+
+
+_CALLS = {
+    "iwe_variance_loss": lambda x, y, tau, u, v, p: iwe_variance_loss(x, y, tau, u, v, (H, W)),
+    "iwe_gradient_magnitude_loss": lambda x, y, tau, u, v, p: iwe_gradient_magnitude_loss(x, y, tau, u, v, (H, W), p=p),
+    "multi_reference_loss": lambda x, y, tau, u, v, p: multi_reference_loss(iwe_variance_loss, x, y, tau, u, v, (H, W)),
+    "iwe": lambda x, y, tau, u, v, p: iwe(x, y, tau, u, v, 0.5, (H, W)),
+    "iwe_contrast": lambda x, y, tau, u, v, p: iwe_contrast(x, y, tau, u, v, (H, W)),
+}
+
+
+@pytest.mark.parametrize("name", sorted(_CALLS))
+def test_flows_of_another_length_are_refused(name):
+    # a length-1 flow was broadcast against the 30 events (and got 30 gradient entries)
+    call = _CALLS[name]
+    x, y, tau, u, v, p = _window(0)
+    for uu, vv, which in ((u[:1], v, "u"), (u, v[:1], "v"), (u, np.float64(0.5), "v"), (u, v[:-1], "v")):
+        with pytest.raises(ValueError, match=rf"^{which} must be 1-D with one entry per event \(30, as x\)"):
+            call(x, y, tau, uu, vv, p)
+    with pytest.raises(ValueError, match=r"^tau must be 1-D"):
+        call(x, y, tau[:1], u, v, p)
+    call(x, y, tau, u, v, p)  # the right length still runs
