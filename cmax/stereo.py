@@ -595,6 +595,11 @@ class StereoEgomotionSolver:
         wins where several land on one pixel), the pixels no left pixel reaches (occluded from the left,
         or outside its view) filled along the row from the farther side, then from the nearest."""
         rho = np.asarray(inverse_depth, dtype=np.float64)
+        if rho.shape != tuple(self.left.sensor_size):
+            raise ValueError(f"inverse_depth must be (H, W) = {tuple(self.left.sensor_size)}, the left camera's "
+                             f"sensor size, got shape {rho.shape}")
+        if not np.all(np.isfinite(rho)):
+            raise ValueError(f"inverse_depth must be finite, got {int(np.sum(~np.isfinite(rho)))} NaN/inf value(s)")
         h, w = rho.shape
         disparity = rho * (self.left.fx * self.right.baseline_m)
         cols = np.rint(np.arange(w)[None, :] - (self.left.cx - self.right.cx) - disparity).astype(np.int64)

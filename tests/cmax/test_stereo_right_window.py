@@ -76,6 +76,18 @@ def test_right_inverse_depth_moves_each_pixel_by_its_disparity():
     assert got[90, 120 + 31 - 19] == pytest.approx(0.25)
 
 
+def test_right_inverse_depth_checks_its_input():
+    # a transposed, flattened or NaN map was used as given before (a wrong view, or a NaN one)
+    solver = StereoEgomotionSolver(CAM, PinholeCamera(CAM.fx, CAM.fy, CAM.cx, CAM.cy, SHAPE, baseline_m=0.1), None)
+    rho = np.full(SHAPE, 0.25)
+    for bad in (rho.T, rho.ravel(), rho[:-1], rho[None]):
+        with pytest.raises(ValueError, match=r"^inverse_depth must be \(H, W\) = \(180, 240\), the left"):
+            solver.right_inverse_depth(bad)
+    rho[3, 4] = np.nan
+    with pytest.raises(ValueError, match=r"^inverse_depth must be finite, got 1 NaN/inf"):
+        solver.right_inverse_depth(rho)
+
+
 def _pair(baseline=1.0):
     """A left window and the right window of the right camera's own rigid motion (w, v + w x B)."""
     right_cam = PinholeCamera(CAM.fx, CAM.fy, CAM.cx, CAM.cy, SHAPE, baseline_m=baseline)
