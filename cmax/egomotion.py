@@ -52,7 +52,7 @@ import numpy as np
 from scipy.optimize import minimize
 
 from ._config import check_field_types
-from .camera import PinholeCamera
+from .camera import CameraError, PinholeCamera
 from .events import Events, check_window, distinct_pixels
 from .fused_bfgs import minimize_linear_field
 from .motion_models import DenseRigidBasis, RigidField, RotationField, rotation_basis
@@ -269,6 +269,11 @@ class RotationSolver:
         self.camera = camera
         self.shape = camera.sensor_size
         self.config = config
+        if not np.all(self._corner_peak() > 0):  # the omega bounds would be infinite (1x1 on its pixel)
+            h, w = self.shape
+            raise CameraError(f"a {h}x{w} (H x W) sensor is too small for the rotation solve: a roll moves none of "
+                              f"its corners, all on the principal point ({camera.cx:g}, {camera.cy:g}); it needs at "
+                              "least 2 pixels (1x2 or 2x1), or a principal point off its one pixel")
         c = config
         self._levels = PatchFlowSolver(self.shape, PatchFlowConfig(
             eps=c.eps, canvas_margin_px=c.canvas_margin_px, tau_refs=c.tau_refs, search_range_px=0.0))
@@ -311,13 +316,17 @@ class RotationSolver:
             y = y + (rng.random(n) - 0.5) * c.dither
         return _Window(x, y, (events.t - float(t0_s)) / duration, (events.p <= 0).astype(np.int64), duration)
 
-    def _omega_bounds(self) -> list[tuple[float, float]]:
-        """Per-axis bounds on w (rad per window) that keep the rotational flow within the canvas margin."""
+    def _corner_peak(self) -> np.ndarray:
+        """(3,) the largest rotational flow (px) at the sensor's corners per rad about each axis."""
         h, w = self.shape
         corners_x = np.array([0.0, w - 1.0, 0.0, w - 1.0])
         corners_y = np.array([0.0, 0.0, h - 1.0, h - 1.0])
         field = RotationField(self.camera, corners_x, corners_y)
-        peak = np.maximum(np.abs(field.bu).max(axis=0), np.abs(field.bv).max(axis=0))
+        return np.maximum(np.abs(field.bu).max(axis=0), np.abs(field.bv).max(axis=0))
+
+    def _omega_bounds(self) -> list[tuple[float, float]]:
+        """Per-axis bounds on w (rad per window) that keep the rotational flow within the canvas margin."""
+        peak = self._corner_peak()
         m = float(self.config.canvas_margin_px)
         return [(-m / p, m / p) for p in peak]
 

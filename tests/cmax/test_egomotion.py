@@ -312,6 +312,22 @@ def test_hot_pixels_are_flagged_not_solved():
         PatchFlowConfig(min_pixels=-1)
 
 
+def test_sensor_too_small_for_the_rotation_solve():
+    # a 1x1 sensor on its principal point: a roll moves no corner, so the omega bounds were infinite and
+    # the solve failed inside cmax.fused_bfgs ("scale needs 3 positive entries")
+    tiny = PinholeCamera(50.0, 50.0, 0.0, 0.0, (1, 1))
+    for solver in (RotationSolver, EgomotionSolver):
+        with pytest.raises(CameraError, match=r"^a 1x1 \(H x W\) sensor is too small for the rotation solve"):
+            solver(tiny)
+    # the smallest that works: 2 pixels (or one pixel off the principal point)
+    ev = from_arrays(np.array([0, 1, 0, 1] * 50), np.zeros(200), np.linspace(0, 0.01, 200), np.tile([1, -1], 100),
+                     sensor_size=(1, 2))
+    config = EgomotionConfig(min_events=1, min_pixels=1)
+    assert RotationSolver(PinholeCamera(50.0, 50.0, 0.5, 0.0, (1, 2)), config).solve(ev, 0.0, 0.01).status in (
+        "ok", "no_motion")
+    RotationSolver(PinholeCamera(50.0, 50.0, 0.5, 0.5, (1, 1)))
+
+
 def test_bad_input():
     win = make_window("rotation", SHAPE, omega=0.05, seed=0, max_events=500)
     wrong = PinholeCamera(200.0, 200.0, 170.0, 130.0, (260, 346))
