@@ -945,6 +945,9 @@ def _run_train(args) -> int:
                        "weights-only copy cannot be resumed")
     if args.model == "flow" and (args.calib is not None or args.init is not None):
         raise CliError(("--calib" if args.calib is not None else "--init") + " applies to --model egodepth")
+    for path in args.data:  # (said here, not by the dataset class a CLI user does not know)
+        if not Path(path).is_file():
+            raise CliError(f"--data {path}: no such file")
     try:
         if args.model == "egodepth":
             from learned.train_egodepth import EgoDepthConfig, load_egodepth_checkpoint, train_egodepth

@@ -156,9 +156,11 @@ def test_bad_input(sim, tmp_path, capsys):
     assert rc == 2 and "unknown TrainConfig field" in err
     rc, _, err = cli(capsys, "train", "--data", sim["data"], "--out", tmp_path / "r2", "--resume", "--no-progress")
     assert rc == 2 and "cannot resume" in err
-    rc, _, err = cli(capsys, "train", "--data", tmp_path / "missing.hdf5", "--out", tmp_path / "r3", "--steps", 1,
-                     "--no-progress")
-    assert rc == 2 and "no such file" in err
+    # the missing file is named as the option that gave it (not "EventWindowDataset: ..."), for either network
+    for model in ("flow", "egodepth"):
+        rc, _, err = cli(capsys, "train", "--model", model, "--data", tmp_path / "missing.hdf5", "--out",
+                         tmp_path / "r3", "--steps", 1, "--no-progress")
+        assert rc == 2 and err.strip() == f"cmax: error: --data {tmp_path / 'missing.hdf5'}: no such file"
     # --teacher with the config's teacher_weight at its default 0 would be silently unused
     cfg.write_text(TOML)
     rc, _, err = cli(capsys, "train", "--data", sim["data"], "--out", tmp_path / "r4", "--config", cfg,
