@@ -85,9 +85,10 @@ class EgomotionConfig:
         default; its per-evaluation Python overhead was about 0.12 ms of a 0.4-0.6 ms evaluation).
     search_range_px, search_steps, roll_steps, search_max_events, search_scale: the rotation search grid
         (``search_steps`` per pitch/yaw axis, ``roll_steps`` for roll; < 2 disables the search).
-    min_events: fewer events -> ``too_few_events``. min_pixels: events on fewer distinct pixels ->
-        ``too_few_pixels`` (a hot pixel or a line of them: no motion can be read from that, and the 6-DoF
-        model's per-patch depths would otherwise spread such events apart and call it motion).
+    min_events: fewer events (and always fewer than 2) -> ``too_few_events``. min_pixels: events on fewer
+        distinct pixels -> ``too_few_pixels`` (a hot pixel or a line of them: no motion can be read from
+        that, and the 6-DoF model's per-patch depths would otherwise spread such events apart and call it
+        motion; 0: off).
         min_improvement: relative loss decrease below which
         a window is ``no_motion``. score_max_events: events (stride subsample, 0 = all) of the
         full-resolution ``loss_before`` / ``loss_after`` (the same as the last rotation level's by default,
@@ -193,6 +194,8 @@ class EgomotionConfig:
             raise ValueError("init_patch_size, init_directions and init_min_events must be >= 1")
         if self.min_pixels < 0:
             raise ValueError(f"min_pixels must be >= 0 (0: off), got {self.min_pixels}")
+        if self.min_events < 0:
+            raise ValueError(f"min_events must be >= 0, got {self.min_events}")
 
     def to_attrs(self) -> dict:
         """Flat dict of plain values, for HDF5 attributes."""
@@ -303,7 +306,7 @@ class RotationSolver:
         check_window(events, t0_s, t1_s, self.shape)
         if not duration > 0 or (n > 1 and events.t[-1] <= events.t[0]):
             return "zero_duration"
-        if n < max(1, self.config.min_events):
+        if n < max(2, self.config.min_events):  # one event holds no motion, whatever min_events / min_pixels say
             return "too_few_events"
         if distinct_pixels(events, self.shape[1], self.config.min_pixels) < self.config.min_pixels:
             return "too_few_pixels"

@@ -94,8 +94,9 @@ class PatchFlowConfig:
     dither: per level, the amplitude in pixels of a fixed, seeded sub-pixel dither of the coordinates
         (0: off; finer at the fine levels, where it would blur); dither_seed: its seed.
     max_iter: L-BFGS iterations of each level; ftol: its relative tolerance on the loss.
-    min_events: windows with fewer events are flagged ``too_few_events``; min_pixels: windows whose events
-        fall on fewer distinct pixels (a hot pixel, a line of them) are flagged ``too_few_pixels``.
+    min_events: windows with fewer events (and always those of fewer than 2) are flagged ``too_few_events``;
+        min_pixels: windows whose events fall on fewer distinct pixels (a hot pixel, a line of them) are
+        flagged ``too_few_pixels`` (0: off).
     min_events_per_patch: finer grids are solved only while their patches hold, on average over the
         patches with events, at least this many events (sparse windows keep a coarser field).
     min_improvement: a solution that lowers the loss by less than this fraction of its zero-flow value
@@ -775,7 +776,7 @@ class PatchFlowSolver:
         check_window(events, t0_s, t1_s, self.shape)
         if not duration > 0 or (n > 1 and events.t[-1] <= events.t[0]):
             return flagged("zero_duration")
-        if n < max(1, c.min_events):
+        if n < max(2, c.min_events):  # one event holds no motion, whatever min_events / min_pixels say (0: off)
             return flagged("too_few_events")
         if distinct_pixels(events, w, c.min_pixels) < c.min_pixels:
             return flagged("too_few_pixels")

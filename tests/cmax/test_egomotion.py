@@ -312,6 +312,20 @@ def test_hot_pixels_are_flagged_not_solved():
         PatchFlowConfig(min_pixels=-1)
 
 
+def test_one_event_is_never_solved():
+    # min_events / min_pixels at 0 (off) or 1 let a window of one event be solved ("ok" for the rigid solve)
+    one = from_arrays([10.0], [20.0], [0.004], [1], sensor_size=SHAPE)
+    two = from_arrays([10.0, 13.0], [20.0, 20.0], [0.002, 0.008], [1, 1], sensor_size=SHAPE)
+    for min_events, min_pixels in ((0, 0), (1, 1), (1, 0)):
+        config = EgomotionConfig(min_events=min_events, min_pixels=min_pixels)
+        for solver in (RotationSolver(CAM, config), EgomotionSolver(CAM, config)):
+            r = solver.solve(one, 0.0, 0.01)
+            assert r.status == "too_few_events" and np.all(np.isnan(r.angular_velocity_rad_per_s))
+            assert solver.solve(two, 0.0, 0.01).status != "too_few_events"
+    with pytest.raises(ValueError, match="min_events must be >= 0"):
+        EgomotionConfig(min_events=-1)
+
+
 def test_sensor_too_small_for_the_rotation_solve():
     # a 1x1 sensor on its principal point: a roll moves no corner, so the omega bounds were infinite and
     # the solve failed inside cmax.fused_bfgs ("scale needs 3 positive entries")

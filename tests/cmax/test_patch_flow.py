@@ -159,6 +159,16 @@ def test_a_window_that_is_not_the_events_is_an_error(solver, windows):
     assert solver.solve(events, 0.0, 0.98).status == "ok"
 
 
+def test_one_event_is_never_solved():
+    # min_events / min_pixels at 0 (off) or 1 let a window of one event be solved as "ok" before
+    one = from_arrays([10.0], [20.0], [0.004], [1], sensor_size=SHAPE)
+    two = from_arrays([10.0, 13.0], [20.0, 20.0], [0.002, 0.008], [1, 1], sensor_size=SHAPE)
+    for min_events, min_pixels in ((0, 0), (1, 1), (1, 0)):
+        solver = PatchFlowSolver(SHAPE, PatchFlowConfig(min_events=min_events, min_pixels=min_pixels))
+        assert solver.solve(one, 0.0, 0.01).status == "too_few_events"
+        assert solver.solve(two, 0.0, 0.01).status != "too_few_events"
+
+
 @pytest.mark.parametrize("kwargs", [
     {"model": "spline"}, {"patch_size": 0}, {"level_scales": (0.5, 1.0)}, {"level_scales": (0, 0.25, 0.5, 1)},
     {"tau_refs": ()}, {"max_iter": (10,)}, {"eps": -1.0}, {"smooth_eps": 0.0}, {"canvas_margin_px": -1},
