@@ -73,18 +73,18 @@ Optional depth and egomotion (used when the result file has these extra per-wind
   (within half a GT depth interval; ``depth_image_raw`` where the GT file has it, since predictions
   and events are on the raw, unrectified pixel grid, else ``depth_image_rect``; recorded as
   ``depth_details["gt_key"]``) over pixels with events, at 10/20/30 m
-  (:func:`eval.metrics.depth_errors`, MVSEC.md section 5; a NaN/inf prediction at a pixel scored at
-  a threshold leaves the frame out of that threshold's mean only, counted in
-  ``depth_details["skipped"]["nonfinite_prediction_<c>m"]``). Depth is scored on the windows whose
+  (:func:`eval.metrics.depth_errors`, MVSEC.md section 5; predictions capped at 30 m, below; a NaN or
+  -inf prediction at a pixel scored at a threshold leaves the frame out of that threshold's mean only,
+  counted in ``depth_details["skipped"]["nonfinite_prediction_<c>m"]``). Depth is scored on the windows whose
   flow is (status ``ok``), and also on those flagged :data:`DEPTH_ONLY_STATUSES` (the stereo solver's
   ``no_motion_depth``: the camera barely moves, the depth is metric from stereo matching alone);
   ``depth_details["n_depth_only_windows"]`` counts the latter. An ``inverse_depth`` whose file attribute
   ``inverse_depth_unit`` is not ``1/m`` (the monocular solver's relative one,
   :data:`cmax.result_file.RELATIVE_INVERSE_DEPTH_UNIT`) is scored after a per-window median scale
-  alignment (the prediction times the median GT / prediction ratio over the scored pixels, then capped
-  at the largest threshold, :data:`ALIGNED_DEPTH_CAP_M`; ``depth_details`` gives ``cap_m`` and
-  ``n_capped_pixels``), as ``depth_scale_aligned``, never as metric ``depth`` (the tables show only the
-  latter).
+  alignment (the prediction times the median GT / prediction ratio over the scored pixels), as
+  ``depth_scale_aligned``, never as metric ``depth`` (the tables show only the latter). Either is capped at
+  the largest threshold, :data:`DEPTH_CAP_M` (an infinite prediction is scored there too);
+  ``depth_details`` gives ``cap_m`` and ``n_capped_pixels``.
 * ``angular_velocity_rad_per_s`` (K, 3) and optionally ``linear_velocity`` (K, 3) (any unit; only
   the direction is scored): the camera's velocities in its own moving frame, constant over the
   window, so the predicted relative pose is their SE(3) exponential over the window,
@@ -148,6 +148,7 @@ from eval.protocols import (
 
 __all__ = [
     "ALIGNED_DEPTH_CAP_M",
+    "DEPTH_CAP_M",
     "METRICS_FORMAT",
     "METRICS_VERSION",
     "PARTS_DIR",
@@ -162,12 +163,18 @@ METRICS_FORMAT = "cmax-metrics"
 METRICS_VERSION = 1
 PARTS_DIR = ".evaluate_parts"
 _DEPTH_THRESHOLDS = (10.0, 20.0, 30.0)
-#: The median-scaled (relative) depth is capped at the evaluation's range, the largest threshold, as the
-#: monocular depth evaluations of Zhou et al. (CVPR 2017) and their successors clip theirs to the range they
-#: evaluate (80 m on KITTI). Without it, one patch whose inverse depth sits at the monocular solver's bound
-#: of zero (no parallax) decides the frame: 4e-8 scored 705 m on one window of a fisheye file, while an
-#: exact zero (infinite depth) left the frame out of the mean altogether.
-ALIGNED_DEPTH_CAP_M = max(_DEPTH_THRESHOLDS)
+#: Predicted depth is capped at the evaluation's range, the largest threshold, as the monocular depth
+#: evaluations of Zhou et al. (CVPR 2017) and their successors clip theirs to the range they evaluate (80 m
+#: on KITTI). Without it, for the median-scaled (relative) depth, one patch whose inverse depth sits at the
+#: monocular solver's bound of zero (no parallax) decided the frame: 4e-8 scored 705 m on one window of a
+#: fisheye file, while an exact zero (infinite depth) left the frame out of the mean altogether. Metric
+#: depth is capped the same way since 2026-12-15: an infinite prediction (a zero inverse depth or
+#: disparity) is scored at the cap instead of leaving its frame out (which flattered a method with such
+#: pixels), and a finite one beyond it as the cap (on the demo's files only the dt = 4 drive's stereo depth
+#: moved: 1.139 -> 1.120 m at 30 m, 0.698 -> 0.698 at 10 m).
+DEPTH_CAP_M = max(_DEPTH_THRESHOLDS)
+#: The earlier name of :data:`DEPTH_CAP_M` (the cap was the median-scaled depth's alone).
+ALIGNED_DEPTH_CAP_M = DEPTH_CAP_M
 
 
 class EvaluationError(ValueError):
@@ -569,8 +576,9 @@ def _depth_frame(inp: _Inputs, k: int, key: str, dts: np.ndarray, half: float, r
     start; ``raw``: from ``depth_image_raw``), or None where no GT depth frame is within half a depth
     period or the window has no event. ``align`` (a relative depth: the monocular solver's): the
     prediction times the median ratio GT / prediction over the event pixels with GT depth under the
-    largest threshold (all NaN where no such pixel has a finite positive prediction), then capped at
-    :data:`ALIGNED_DEPTH_CAP_M` (a zero inverse depth, infinitely far, is scored at the cap as well)."""
+    largest threshold (all NaN where no such pixel has a finite positive prediction). Either is then
+    capped at :data:`DEPTH_CAP_M` (a zero inverse depth, infinitely far, is scored at the cap as well; NaN
+    stays NaN)."""
     t0, t1, _, e0, e1 = inp.window(k)
     j = int(np.argmin(np.abs(dts - t0)))
     if abs(dts[j] - t0) > half or e1 <= e0:
@@ -586,9 +594,8 @@ def _depth_frame(inp: _Inputs, k: int, key: str, dts: np.ndarray, half: float, r
         with np.errstate(invalid="ignore"):
             use = (mask & np.isfinite(gt) & (gt > 0) & (gt < max(_DEPTH_THRESHOLDS)) & np.isfinite(pred)
                    & (pred > 0))
-        pred = (np.minimum(pred * float(np.median(gt[use] / pred[use])), ALIGNED_DEPTH_CAP_M) if use.any()
-                else np.full_like(pred, np.nan))
-    return pred, gt, mask
+        pred = pred * float(np.median(gt[use] / pred[use])) if use.any() else np.full_like(pred, np.nan)
+    return np.minimum(pred, DEPTH_CAP_M), gt, mask  # (np.minimum keeps NaN)
 
 
 def _depth_times(inp: _Inputs):
@@ -643,15 +650,13 @@ def _evaluate_depth(inp: _Inputs, ks: list[int], key: str, align: bool = False,
             skipped["no_gt_depth_or_events"] = skipped.get("no_gt_depth_or_events", 0) + 1
             continue
         per_frame.append(_frame_scores(frame, skipped))
-        if align:  # scored pixels (at the largest threshold) whose scaled depth reached the cap
-            with np.errstate(invalid="ignore"):
-                n_capped += int(np.sum(frame[2] & (frame[1] > 0) & (frame[1] < ALIGNED_DEPTH_CAP_M)
-                                       & (frame[0] >= ALIGNED_DEPTH_CAP_M)))
+        with np.errstate(invalid="ignore"):  # scored pixels (at the largest threshold) whose depth reached the cap
+            n_capped += int(np.sum(frame[2] & (frame[1] > 0) & (frame[1] < DEPTH_CAP_M) & (frame[0] >= DEPTH_CAP_M)))
         for name, region in regions.items():
             per_region[name].append(_frame_scores((frame[0], frame[1], frame[2] & region)))
     gt_key = "depth_image_raw" if times[2] else "depth_image_rect"
-    scale = ({"scale": "per-window median of GT / prediction (a relative depth)", "cap_m": ALIGNED_DEPTH_CAP_M,
-              "n_capped_pixels": n_capped} if align else {})
+    scale = {"scale": "per-window median of GT / prediction (a relative depth)"} if align else {}
+    scale.update(cap_m=DEPTH_CAP_M, n_capped_pixels=n_capped)
     by_region = {name: ({str(int(c)): v["error_m"] for c, v in aggregate_depth_errors(rows).items()}
                         if any(rows) else None) for name, rows in per_region.items()}
     if not any(per_frame):

@@ -12,8 +12,8 @@ Windows and network input: as :mod:`learned.predict` (grayscale frame ``i`` to `
   cropped back (the disparity decoder is fully convolutional and its scale is fixed in px), so that
   depth and flow cover every pixel;
 * ``depth_m`` (H, W) = ``f b / d`` with the camera's ``f = fx`` and baseline ``b`` (the checkpoint's
-  training cameras, or ``calib``); inf where the disparity is 0 (``cmax evaluate`` counts such frames
-  as non-finite predictions);
+  training cameras, or ``calib``); inf where the disparity is 0 (``cmax evaluate`` scores such pixels
+  at its 30 m cap);
 * ``flow_px_per_s`` (2, H, W): the rigid flow of that depth and pose
   (:func:`learned.egodepth_geometry.flow_from_disparity_pose`, px per bin) times
   ``(B - 1) / (t_N - t_0)``;

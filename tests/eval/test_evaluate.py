@@ -16,6 +16,7 @@ from cmax.result_file import RELATIVE_INVERSE_DEPTH_UNIT, SolveResult, write_res
 from cmax.se3 import pose_to_twist, twist_to_pose
 from eval.evaluate import (
     ALIGNED_DEPTH_CAP_M,
+    DEPTH_CAP_M,
     EvaluationError,
     evaluate_flow,
     match_frame_windows,
@@ -717,7 +718,7 @@ def test_a_nonfinite_depth_leaves_only_its_thresholds(tmp_path):
     with h5py.File(seq["gt"], "r+") as f:
         f["davis/left/depth_image_rect"][:, 0, :] = 25.0  # one row far away: scored only at 30 m
     depth = np.full((16, H, W), 5.5, np.float32)
-    depth[0, 0, :] = np.inf  # window 0: no depth on that row
+    depth[0, 0, :] = np.nan  # window 0: no depth on that row
     m = run(seq, make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V, extras={"depth_m": depth}),
             tmp_path / "out")
     d = m["depth_details"]
@@ -725,3 +726,19 @@ def test_a_nonfinite_depth_leaves_only_its_thresholds(tmp_path):
     assert d["per_threshold"]["10"]["n_frames"] == d["per_threshold"]["20"]["n_frames"] == 16
     assert d["per_threshold"]["30"]["n_frames"] == 15
     assert m["depth"]["10"] == pytest.approx(0.5) and m["depth"]["20"] == pytest.approx(0.5)
+    assert d["cap_m"] == DEPTH_CAP_M == 30.0 and d["n_capped_pixels"] == 0
+    # an infinite depth (a zero disparity) is scored at the cap, 5 m beyond the row's 25 m, not left out; a
+    # finite one beyond the cap likewise
+    far = {}
+    for value in (np.inf, 1e6):
+        depth[0, 0, :] = value
+        far[value] = run(seq, make_pred(tmp_path / f"p{value}.h5", seq["data"], 1, lambda k, t0, t1: V,
+                                        extras={"depth_m": depth}), tmp_path / f"out{value}")
+    for scored in far.values():
+        d = scored["depth_details"]
+        assert d["skipped"] == {} and d["per_threshold"]["30"]["n_frames"] == 16
+        assert d["n_capped_pixels"] > 0 and scored["depth"]["10"] == pytest.approx(0.5)  # (the row's event pixels)
+    assert far[np.inf]["depth_details"]["n_capped_pixels"] == far[1e6]["depth_details"]["n_capped_pixels"]
+    assert far[np.inf]["depth"]["30"] == pytest.approx(far[1e6]["depth"]["30"], rel=1e-12)
+    # window 0's far row is 5 m off at the cap, the other windows' (5.5 m predicted) 19.5 m
+    assert 0.5 < far[np.inf]["depth"]["30"] < m["depth"]["30"]
