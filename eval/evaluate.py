@@ -69,7 +69,7 @@ Output, in ``out_dir`` (written atomically; nothing half-written):
 Optional depth and egomotion (used when the result file has these extra per-window arrays):
 
 * ``depth_m`` (K, H, W) metres, or ``inverse_depth`` (K, H, W) 1/m (``depth = 1 / inverse_depth``;
-  non-positive values are infinite depth): compared with the GT depth frame nearest to ``t0``
+  non-positive values are infinite depth, NaN no estimate): compared with the GT depth frame nearest to ``t0``
   (within half a GT depth interval; ``depth_image_raw`` where the GT file has it, since predictions
   and events are on the raw, unrectified pixel grid, else ``depth_image_rect``; recorded as
   ``depth_details["gt_key"]``) over pixels with events, at 10/20/30 m
@@ -585,8 +585,8 @@ def _depth_frame(inp: _Inputs, k: int, key: str, dts: np.ndarray, half: float, r
         return None
     pred = np.asarray(inp.pred.extras[key][k], dtype=np.float64)
     if key == "inverse_depth":
-        with np.errstate(divide="ignore"):
-            pred = np.where(pred > 0, 1.0 / pred, np.inf)
+        with np.errstate(divide="ignore"):  # (NaN, no estimate, stays NaN: NaN > 0 is False)
+            pred = np.where(pred > 0, 1.0 / pred, np.where(np.isnan(pred), np.nan, np.inf))
     ev = inp.events(e0, e1)
     mask = event_count_image(ev.x, ev.y, inp.sensor_size) > 0
     gt = inp.gt.depth(j, raw=raw)
@@ -617,8 +617,9 @@ def _depth_times(inp: _Inputs):
 
 
 def _frame_scores(frame, skipped: dict | None = None) -> dict:
-    """:func:`eval.metrics.depth_errors` of one ``(pred, gt, mask)`` frame at each threshold; a NaN/inf
-    prediction at a pixel scored only at 30 m leaves the frame's 10 m figure (counted in ``skipped``)."""
+    """:func:`eval.metrics.depth_errors` of one ``(pred, gt, mask)`` frame at each threshold; a NaN or -inf
+    prediction (+inf is capped before, :func:`_depth_frame`) at a pixel scored only at 30 m leaves the frame
+    out of the 30 m mean alone (counted in ``skipped``)."""
     scores = {}
     for c in _DEPTH_THRESHOLDS:
         try:

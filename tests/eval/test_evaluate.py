@@ -742,3 +742,30 @@ def test_a_nonfinite_depth_leaves_only_its_thresholds(tmp_path):
     assert far[np.inf]["depth"]["30"] == pytest.approx(far[1e6]["depth"]["30"], rel=1e-12)
     # window 0's far row is 5 m off at the cap, the other windows' (5.5 m predicted) 19.5 m
     assert 0.5 < far[np.inf]["depth"]["30"] < m["depth"]["30"]
+
+
+def test_a_nan_inverse_depth_is_no_estimate_not_infinitely_far(tmp_path):
+    """A NaN metric inverse depth leaves its frame out of the thresholds it is scored at (as a NaN depth_m does);
+    only a non-positive one is infinitely far, scored at the cap."""
+    import h5py
+
+    seq = make_sequence(tmp_path)
+    with h5py.File(seq["gt"], "r+") as f:
+        f["davis/left/depth_image_rect"][:, 0, :] = 25.0  # one row far away: scored only at 30 m
+    scored = {}
+    for name, fill, key, base in (("inv_nan", np.nan, "inverse_depth", 1 / 5.5), ("depth_nan", np.nan, "depth_m", 5.5),
+                                  ("inv_zero", 0.0, "inverse_depth", 1 / 5.5), ("depth_inf", np.inf, "depth_m", 5.5)):
+        arr = np.full((16, H, W), base, np.float32)
+        arr[0, 0, :] = fill
+        scored[name] = run(seq, make_pred(tmp_path / f"{name}.h5", seq["data"], 1, lambda k, t0, t1: V,
+                                          attrs={"method": "toy", "inverse_depth_unit": "1/m"}, extras={key: arr}),
+                           tmp_path / f"out_{name}")
+    for name in ("inv_nan", "depth_nan"):
+        d = scored[name]["depth_details"]
+        assert d["skipped"] == {"nonfinite_prediction_30m": 1} and d["per_threshold"]["30"]["n_frames"] == 15
+        assert d["n_capped_pixels"] == 0
+    assert scored["inv_nan"]["depth"]["30"] == pytest.approx(scored["depth_nan"]["depth"]["30"], rel=1e-5)
+    for name in ("inv_zero", "depth_inf"):
+        d = scored[name]["depth_details"]
+        assert d["skipped"] == {} and d["per_threshold"]["30"]["n_frames"] == 16 and d["n_capped_pixels"] > 0
+    assert scored["inv_zero"]["depth"]["30"] == pytest.approx(scored["depth_inf"]["depth"]["30"], rel=1e-5)
