@@ -285,7 +285,8 @@ def depth_table(rows: Iterable[DepthRow], fmt: str = "markdown", include_publish
         body.append(cells)
     caption = "Average depth error in metres over pixels with events and GT below the threshold."
     if partial:
-        caption += (" Frames left out of a cell because the prediction is not finite (e.g. an infinite depth) on "
+        caption += (" Frames left out of a cell because the prediction is not finite (NaN or -inf; an infinite "
+                    "depth is scored at the 30 m cap since 2026-12-15, left out before) on "
                     "a pixel it scores: " + "; ".join(partial) + ".")
     return _render([(s, len(thresholds)) for s in sequences], [f"{c} m" for c in thresholds] * len(sequences),
                    [(None, body)], fmt, caption)

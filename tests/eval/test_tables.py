@@ -114,8 +114,8 @@ def test_load_results_and_tables_from_dirs(tmp_path):
           "30": 4.0}, depth_details={"skipped": {"nonfinite_prediction_10m": 0, "nonfinite_prediction_30m": 3,
                                                  "no_gt_depth_or_events": 5}})
     text = results_tables(load_results([tmp_path / "c"]), "markdown", sequences=["indoor_flying2"])
-    assert "the prediction is not finite (e.g. an infinite depth) on a pixel it scores: inf, indoor_flying2: 3 at " \
-           "30 m." in text
+    assert "the prediction is not finite (NaN or -inf; an infinite depth is scored at the 30 m cap since 2026-12-15, " \
+           "left out before) on a pixel it scores: inf, indoor_flying2: 3 at 30 m." in text
     assert "outdoor_day1" not in text
 
 
