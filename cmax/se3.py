@@ -61,8 +61,7 @@ def twist_to_pose(w, v, dt: float) -> tuple[np.ndarray, np.ndarray]:
     start's camera frame, of a camera moving at the constant body velocities ``w`` (rad/s) and ``v`` (..., 3
     each; any unit, ``t`` has it times seconds) (module docstring)."""
     dt = float(dt)
-    phi = _checked("w", w, dt, False) * dt
-    step = _checked("v", v, dt, False) * dt
+    phi, step = np.broadcast_arrays(_checked("w", w, dt, False) * dt, _checked("v", v, dt, False) * dt)
     k = _hat(phi)
     k2 = k @ k
     c0, c1, c2 = _coefficients(phi)

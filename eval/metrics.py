@@ -381,8 +381,10 @@ def pose_at(pose_ts, poses, t_s) -> np.ndarray:
     if ts.shape[0] > 1 and np.any(np.diff(ts) <= 0):
         raise MetricsError("pose timestamps must be strictly increasing")
     i = int(np.searchsorted(ts, t, side="right")) - 1
-    if i >= ts.shape[0] - 1:
-        return T[-1].copy()
+    if i >= ts.shape[0] - 1:  # the last pose, its rotation projected as slerp's are (for arre_rad's check)
+        out = T[-1].copy()
+        out[:3, :3] = Rotation.from_matrix(T[-1, :3, :3]).as_matrix()
+        return out
     a = (t - ts[i]) / (ts[i + 1] - ts[i])
     slerp = Slerp([0.0, 1.0], Rotation.from_matrix(T[i:i + 2, :3, :3]))
     out = np.eye(4)

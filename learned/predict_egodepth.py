@@ -20,8 +20,10 @@ Windows and network input: as :mod:`learned.predict` (grayscale frame ``i`` to `
 * ``angular_velocity_rad_per_s`` (3,) and ``linear_velocity`` (3,) [m/s]: the camera's relative pose
   over the input span (``R_rel = R^T``, ``t_rel = -R^T T``,
   :func:`learned.egodepth_geometry.pose_to_relative_motion`) as constant body velocities over
-  ``t_N - t_0``: the SE(3) log of ``(R_rel, t_rel)`` (:func:`cmax.se3.pose_to_twist`), which
-  :mod:`eval.evaluate` turns back into that relative pose (before 2026-12-15 ``t_rel / (t_N - t_0)``);
+  ``t_N - t_0``: the SE(3) log of ``(R_rel, t_rel)`` (:func:`cmax.se3.pose_to_twist`; before 2026-12-15
+  ``t_rel / (t_N - t_0)``). :mod:`eval.evaluate` integrates those velocities over the window's own length
+  ``t1 - t0``, which gives back ``(R_rel, t_rel)`` where the input span is the window (about twice it
+  with the default ``num_events`` on the simulated drives);
 * extras ``pose_euler_rad``, ``pose_translation_m`` (the network's raw output), ``input_t0_s``,
   ``input_t1_s``, ``input_num_events``.
 

@@ -65,6 +65,9 @@ def test_pose_to_twist_inverts_it_in_batches():
     w2, v2 = pose_to_twist(R, t, 0.1)
     np.testing.assert_allclose(w2, w, atol=1e-9)
     np.testing.assert_allclose(v2, v, atol=1e-9)
+    Rb, tb = twist_to_pose(w[0, 1], v[:, 1], 0.1)  # one w for a batch of v: broadcast, both batched
+    assert Rb.shape == (7, 3, 3) and tb.shape == (7, 3)
+    np.testing.assert_allclose(tb[2], twist_to_pose(w[0, 1], v[2, 1], 0.1)[1], atol=1e-15)
     R0, t0 = twist_to_pose(np.zeros(3), [1.0, 2.0, 3.0], 0.0)  # a zero-length window: the identity
     np.testing.assert_array_equal(R0, np.eye(3))
     np.testing.assert_array_equal(t0, np.zeros(3))

@@ -363,9 +363,17 @@ def test_relative_pose_and_interpolation():
     mid = pose_at(ts, poses, 0.25)
     np.testing.assert_allclose(mid[:3, 3], [0.5, 1.0, 0.0])
     assert rotation_angle_rad(mid[:3, :3]) == pytest.approx(0.05)
-    np.testing.assert_allclose(pose_at(ts, poses, 1.0), poses[1])
+    np.testing.assert_allclose(pose_at(ts, poses, 1.0), poses[1], atol=1e-15)
     with pytest.raises(MetricsError, match="outside"):
         pose_at(ts, poses, 1.5)
+    # GT stored coarsely (3 decimals): the last pose's rotation is projected as the interpolated ones are,
+    # so a window ending there is still scored by arre_rad (which refuses non-rotations)
+    coarse = np.round(poses, 3)
+    last, inner = pose_at(ts, coarse, 1.0), pose_at(ts, coarse, 0.999)
+    for T in (last, inner):
+        np.testing.assert_allclose(T[:3, :3].T @ T[:3, :3], np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(last, coarse[1], atol=1e-3)
+    assert arre_rad(last[:3, :3], inner[:3, :3]) < 1e-2
 
 
 def test_protocol_is_frozen_dataclass():
