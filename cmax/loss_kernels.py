@@ -470,7 +470,15 @@ __all__.append("polarity_channel")
 
 
 def warp(x, y, tau, u, v, tau_ref: float):
-    """Warped coordinates ``x + (tau_ref - tau) u, y + (tau_ref - tau) v`` (paper eq. 4), float64."""
+    """Warped coordinates ``x + (tau_ref - tau) u, y + (tau_ref - tau) v`` (paper eq. 4), float64, of 1-D
+    ``x, y, tau, u, v`` of one length: a flow per event, none broadcast against the events (a length-1 flow
+    would get a gradient per event)."""
+    if np.ndim(x) != 1:
+        raise ValueError(f"x must be 1-D (one entry per event), got shape {np.shape(x)}")
+    n = np.shape(x)[0]
+    for name, a in (("y", y), ("tau", tau), ("u", u), ("v", v)):
+        if np.shape(a) != (n,):
+            raise ValueError(f"{name} must be 1-D with one entry per event ({n}, as x), got shape {np.shape(a)}")
     dt = float(tau_ref) - np.asarray(tau, dtype=np.float64)
     return (np.asarray(x, dtype=np.float64) + dt * np.asarray(u, dtype=np.float64),
             np.asarray(y, dtype=np.float64) + dt * np.asarray(v, dtype=np.float64))

@@ -65,21 +65,9 @@ def gradient_magnitude(image: np.ndarray) -> tuple[float, np.ndarray]:
     return value, grad
 
 
-def _warp(x, y, tau, u, v, tau_ref: float):
-    """:func:`cmax.loss_kernels.warp` of 1-D ``x, y, tau, u, v`` of one length: a flow per event, none
-    broadcast against the events (a length-1 flow would get a gradient per event)."""
-    if np.ndim(x) != 1:
-        raise ValueError(f"x must be 1-D (one entry per event), got shape {np.shape(x)}")
-    n = np.shape(x)[0]
-    for name, a in (("y", y), ("tau", tau), ("u", u), ("v", v)):
-        if np.shape(a) != (n,):
-            raise ValueError(f"{name} must be 1-D with one entry per event ({n}, as x), got shape {np.shape(a)}")
-    return warp(x, y, tau, u, v, tau_ref)
-
-
 def iwe(x, y, tau, u, v, tau_ref: float, shape: tuple[int, int], p=None) -> np.ndarray:
     """The image of warped events (H, W) at ``tau_ref``: unsigned, or weighted by ``p`` when given."""
-    xw, yw = _warp(x, y, tau, u, v, tau_ref)
+    xw, yw = warp(x, y, tau, u, v, tau_ref)
     return splat(xw, yw, shape, weight=None if p is None else np.asarray(p, dtype=np.float64))[0]
 
 
@@ -87,7 +75,7 @@ def _iwe_objective(measure: Callable[[np.ndarray], tuple[float, np.ndarray]], x,
                    tau_ref: float, shape, p=None):
     tau = np.asarray(tau, dtype=np.float64)
     weight = None if p is None else np.asarray(p, dtype=np.float64)
-    xw, yw = _warp(x, y, tau, u, v, tau_ref)
+    xw, yw = warp(x, y, tau, u, v, tau_ref)
     image = splat(xw, yw, shape, weight=weight)[0]
     value, d_image = measure(image)
     gx, gy = splat_vjp(xw, yw, -d_image, weight=weight)
@@ -165,5 +153,5 @@ def gaussian_iwe(x, y, shape: tuple[int, int], sigma: float = 1.0, weight=None) 
 def iwe_contrast(x, y, tau, u, v, shape: tuple[int, int], tau_ref: float = 0.5, sigma: float = 1.0) -> float:
     """Sharpness of the warped events: the variance of their :func:`gaussian_iwe` at ``tau_ref``
     (flows ``u, v`` in pixels per window; zero flow gives the plain event image's)."""
-    xw, yw = _warp(x, y, tau, u, v, tau_ref)
+    xw, yw = warp(x, y, tau, u, v, tau_ref)
     return float(gaussian_iwe(xw, yw, shape, sigma).var())

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["pose_to_twist", "twist_to_pose"]
+__all__ = ["pose_to_twist", "rotation_log", "twist_to_pose"]
 
 
 def _hat(phi: np.ndarray) -> np.ndarray:
@@ -71,6 +71,18 @@ def twist_to_pose(w, v, dt: float) -> tuple[np.ndarray, np.ndarray]:
     return rot, np.einsum("...ij,...j->...i", vmat, step)
 
 
+def rotation_log(rot) -> np.ndarray:
+    """Rotation vectors (..., 3) (axis times angle, rad) of rotation matrices (..., 3, 3): the SO(3) log
+    (angles below pi)."""
+    m = np.asarray(rot, dtype=np.float64)
+    cos = np.clip((np.trace(m, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
+    angle = np.arccos(cos)
+    vee = 0.5 * np.stack([m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]], -1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        scale = np.where(angle < 1e-8, 1.0, angle / np.where(angle < 1e-8, 1.0, np.sin(angle)))
+    return vee * scale[..., None]
+
+
 def pose_to_twist(rot, t, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """``(w, v)`` (..., 3 each; rad/s and ``t``'s unit per second): the constant body velocities whose
     :func:`twist_to_pose` over ``dt`` is the relative pose ``(rot (..., 3, 3), t (..., 3))`` (rotation
@@ -82,13 +94,7 @@ def pose_to_twist(rot, t, dt: float) -> tuple[np.ndarray, np.ndarray]:
         raise ValueError(f"rot must have shape {t.shape[:-1] + (3, 3)} (t's batch), got {m.shape}")
     if not np.all(np.isfinite(m)):
         raise ValueError("rot holds NaN/inf")
-    cos = np.clip((np.trace(m, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
-    angle = np.arccos(cos)
-    vee = 0.5 * np.stack([m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]], -1)
-    sin = np.sin(angle)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        scale = np.where(angle < 1e-8, 1.0, angle / np.where(angle < 1e-8, 1.0, sin))
-    phi = vee * scale[..., None]
+    phi = rotation_log(m)
     k = _hat(phi)
     _, c1, c2 = _coefficients(phi)
     vmat = np.eye(3) + c1[..., None, None] * k + c2[..., None, None] * (k @ k)

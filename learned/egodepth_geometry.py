@@ -26,12 +26,12 @@ Intrinsics are per sample, ``(N, 4)`` = ``(fx, fy, cx, cy)`` in the pixel frame 
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import torch
 from torch import Tensor
 from torch.nn import functional as F
+
+from cmax.se3 import rotation_log
 
 __all__ = [
     "crop_intrinsics",
@@ -168,15 +168,5 @@ def relative_motion_to_pose(r_rel, t_rel) -> np.ndarray:
 
 def rotation_matrix_to_rotvec(r) -> np.ndarray:
     """Rotation vectors (N, 3) (axis times angle, rad) of rotation matrices (N, 3, 3) (log map; angles
-    below pi)."""
-    m = np.asarray(r, dtype=np.float64).reshape(-1, 3, 3)
-    out = np.zeros((m.shape[0], 3))
-    for i, ri in enumerate(m):
-        cos = min(max((np.trace(ri) - 1.0) / 2.0, -1.0), 1.0)
-        angle = math.acos(cos)
-        vee = np.array([ri[2, 1] - ri[1, 2], ri[0, 2] - ri[2, 0], ri[1, 0] - ri[0, 1]])
-        if angle < 1e-8:
-            out[i] = 0.5 * vee
-        else:
-            out[i] = vee * (angle / (2.0 * math.sin(angle)))
-    return out
+    below pi): :func:`cmax.se3.rotation_log`."""
+    return rotation_log(np.asarray(r, dtype=np.float64).reshape(-1, 3, 3))
