@@ -47,8 +47,12 @@ Output, in ``out_dir`` (written atomically; nothing half-written):
                                                # ("zero_flow_note" instead where a --resume met windows
                                                # cached by an earlier version)
      "windows": [{"k", "frame", "t0_s", "t1_s", "status", "aee", "outlier_pct", "n_pixels",
-                  "n_events", "zero_flow_aee", "zero_flow_outlier_pct"}, ...],  # NaN written as null
+                  "n_events", "zero_flow_aee", "zero_flow_outlier_pct",  # NaN written as null
+                  "arre_rad", "arpe_deg", "gt_rotation_rad", "gt_translation_m"}, ...],
+                  # the last four on the windows whose egomotion is scored (arpe_deg null where the
+                  # window's translation is not: a zero predicted or GT translation)
      "egomotion": {"arpe_deg", "arre_rad", "arre_norm", "n_windows",    # when the result has velocities
+                   "arpe_median_deg", "arre_median_rad",
                    "arpe_n_windows"},            # only where fewer windows have a translation to score
      "depth": {"10": m, "20": m, "30": m}, "depth_details": {...},      # when the result has metric depth
      "depth_scale_aligned": {"10": m, ...},   # instead, for a relative (monocular) inverse depth
@@ -61,7 +65,8 @@ Output, in ``out_dir`` (written atomically; nothing half-written):
   read by :func:`eval.tables.load_results`.
 * ``figures/``: a few windows (:func:`eval.figures.save_window_figure`), with depth their depth maps
   (``depth_KKKKK.png``, :func:`eval.figures.save_depth_figure`) and, with egomotion, the trajectory
-  (:func:`eval.figures.save_trajectory_figure`).
+  (:func:`eval.figures.save_trajectory_figure`) and each window's errors over the sequence beside its GT
+  motion (``egomotion_errors.png``, :func:`eval.figures.save_egomotion_errors_figure`).
 * ``.evaluate_parts/``: the per-window cache (``manifest.json`` and ``windows.jsonl``, one JSON
   record per finished window). ``resume=True`` reuses it when the inputs and settings are unchanged
   (otherwise an error says what changed); without ``resume`` it is discarded.
@@ -127,14 +132,15 @@ from eval.flow_gt import FlowGTError, propagate_flow_gt
 from eval.metrics import (
     MetricsError,
     aggregate_depth_errors,
-    arpe_deg,
-    arre_rad,
     depth_errors,
+    direction_errors_deg,
     event_count_image,
     flow_error,
     flow_eval_mask,
     pose_at,
     relative_pose,
+    rotation_angle_rad,
+    rotation_errors_rad,
 )
 from eval.mvsec_gt import MvsecGT, MvsecGTError, load_evflownet_flow_npz
 from eval.protocols import (
@@ -725,7 +731,8 @@ def _evaluate_egomotion(inp: _Inputs, ks: list[int]) -> dict | None:
         return None
     w = inp.pred.extras["angular_velocity_rad_per_s"]
     v = inp.pred.extras.get("linear_velocity")
-    r_pred, r_gt, t_pred, t_gt, used, traj = [], [], [], [], [], []
+    r_pred, r_gt, t_pred, t_gt, used, traj, t_used = [], [], [], [], [], [], []
+    gt_step_m = []
     for k in ks:
         t0, t1, _, _, _ = inp.window(k)
         if not (pts[0] <= t0 and t1 <= pts[-1]):
@@ -742,24 +749,34 @@ def _evaluate_egomotion(inp: _Inputs, ks: list[int]) -> dict | None:
         r_pred.append(rot)
         r_gt.append(rel[:3, :3])
         used.append(k)
+        gt_step_m.append(float(np.linalg.norm(rel[:3, 3])))
         # the translation direction is defined only where both translations are nonzero (a zero-velocity
         # prediction, or a camera that only rotates); the rotation is scored either way
         if np.linalg.norm(step) > 0 and np.linalg.norm(rel[:3, 3]) > 0:
             t_pred.append(step)
             t_gt.append(rel[:3, 3])
+            t_used.append(k)
         traj.append((t0, t1, T0, T1, r_pred[-1], step))
     if not used:
         return {"rotation": {"arre_rad": None, "n_windows": 0}}
-    out = {"arre_rad": arre_rad(np.array(r_pred), np.array(r_gt), "angle"), "arre_norm": "angle",
-           "n_windows": len(used)}
+    rot_err = rotation_errors_rad(np.array(r_pred), np.array(r_gt), "angle")
+    dir_err = direction_errors_deg(np.array(t_pred), np.array(t_gt)) if t_pred else np.zeros(0)
+    # each scored window's own errors (into its metrics.json record) and the GT motion they are measured on
+    by_k = dict(zip(t_used, dir_err.tolist(), strict=True))
+    per_window = {k: {"arre_rad": float(rot_err[i]), "arpe_deg": by_k.get(k),
+                      "gt_rotation_rad": float(rotation_angle_rad(r_gt[i])), "gt_translation_m": gt_step_m[i]}
+                  for i, k in enumerate(used)}
+    out = {"arre_rad": float(np.mean(rot_err)), "arre_norm": "angle", "n_windows": len(used),
+           "arre_median_rad": float(np.median(rot_err))}
     if t_pred:
-        out["arpe_deg"] = arpe_deg(np.array(t_pred), np.array(t_gt))
+        out["arpe_deg"] = float(np.mean(dir_err))
+        out["arpe_median_deg"] = float(np.median(dir_err))
         if len(t_pred) < len(used):
             out["arpe_n_windows"] = len(t_pred)
-        return {"egomotion": out, "trajectory": traj}
+        return {"egomotion": out, "trajectory": traj, "per_window": per_window}
     if v is not None:
         out["arpe_n_windows"] = 0  # translations predicted, none scoreable (a zero velocity or no GT translation)
-    return {"rotation": out}
+    return {"rotation": out, "per_window": per_window}
 
 
 def _trajectory(traj, tol_s: float):
@@ -890,6 +907,22 @@ def _evaluate_extras_and_draw(inp: _Inputs, metrics: dict, records: list, by_k: 
                 fig_paths.append(str(rel))
         elif e is not None:
             metrics["rotation"] = e["rotation"]
+        per_window = (e or {}).get("per_window") or {}
+        # each scored window's own errors in its record (copies: the records are the evaluation cache's)
+        for i, r in enumerate(records):
+            if r["k"] in per_window:
+                records[i] = {**r, **per_window[r["k"]]}
+        if figures > 0 and per_window:
+            from eval.figures import save_egomotion_errors_figure
+
+            scored = [r for r in records if r["k"] in per_window]
+            rel = Path("figures") / "egomotion_errors.png"
+            save_egomotion_errors_figure(
+                stage / rel, [0.5 * (r["t0_s"] + r["t1_s"]) for r in scored],
+                [np.nan if r["arpe_deg"] is None else r["arpe_deg"] for r in scored],
+                [r["arre_rad"] for r in scored], [r["gt_translation_m"] for r in scored],
+                [r["gt_rotation_rad"] for r in scored], title=f"{method} on {sequence}")
+            fig_paths.append(str(rel))
     if figures > 0:
         fig_paths = _window_figures(inp, by_k, protocol, outdoor, stage, figures, sequence, method, dt) + fig_paths
     return fig_paths

@@ -9,6 +9,8 @@
 * :func:`save_flow_figure`: a single flow field coloured by direction, with the inset.
 * :func:`save_trajectory_figure`: GT vs estimated camera positions (two planar projections and the
   per-axis positions over time), from position arrays.
+* :func:`save_egomotion_errors_figure`: each window's ARPE and ARRE over the sequence, above its GT
+  translation and rotation.
 
 Flows are displacements in pixels (2, H, W) = (dx, dy); positions in metres (N, 3).
 """
@@ -29,6 +31,7 @@ __all__ = [
     "add_color_wheel_inset",
     "flow_panel",
     "save_depth_figure",
+    "save_egomotion_errors_figure",
     "save_figure_png",
     "save_flow_figure",
     "save_trajectory_figure",
@@ -310,3 +313,66 @@ def save_trajectory_figure(path: str | os.PathLike, gt_xyz, est_xyz, t_s=None, t
                  fontsize=9)
     fig.tight_layout()
     return save_figure_png(fig, path)
+
+
+def _series(name: str, a, n: int, allow_nan: bool = False) -> np.ndarray:
+    s = np.asarray(a, dtype=np.float64)
+    if s.shape != (n,):
+        raise FigureError(f"{name}: expected shape ({n},), got {s.shape}")
+    if not np.all(np.isfinite(s) | (allow_nan & np.isnan(s))):
+        raise FigureError(f"{name}: holds {'inf' if allow_nan else 'NaN/inf'}")
+    return s
+
+
+def save_egomotion_errors_figure(path: str | os.PathLike, t_s, arpe_deg, arre_rad, gt_translation_m,
+                                 gt_rotation_rad, title: str | None = None) -> Path:
+    """PNG of each window's egomotion errors over the sequence, above the GT motion they were measured on.
+
+    Args:
+        t_s: (N,) window times [s] (drawn from the first one).
+        arpe_deg: (N,) translation-direction errors [deg]; NaN where a window's translation is not scored.
+        arre_rad: (N,) rotation errors [rad] (drawn in degrees).
+        gt_translation_m, gt_rotation_rad: (N,) the GT translation length [m] and rotation angle [rad] of
+            each window.
+    Panels: the errors per window with their means (dashed); the GT motion per window, translation in cm
+    and rotation in degrees (a small translation is where a window's direction is least observable).
+    """
+    plt = _pyplot()
+    t = np.asarray(t_s, dtype=np.float64)
+    if t.ndim != 1 or t.size < 1 or not np.all(np.isfinite(t)):
+        raise FigureError(f"t_s: expected a finite (N,) array with N >= 1, got shape {t.shape}")
+    n = t.size
+    arpe = _series("arpe_deg", arpe_deg, n, allow_nan=True)
+    arre = np.degrees(_series("arre_rad", arre_rad, n))
+    step_cm = 100.0 * _series("gt_translation_m", gt_translation_m, n)
+    rot = np.degrees(_series("gt_rotation_rad", gt_rotation_rad, n))
+    t = t - t[0]
+    fig, (ax_e, ax_m) = plt.subplots(2, 1, figsize=(9.0, 5.5), sharex=True)
+    scored = ~np.isnan(arpe)
+    if np.any(scored):
+        ax_e.plot(t[scored], arpe[scored], "o-", color="tab:red", ms=3, lw=1.0,
+                  label=f"ARPE (mean {np.mean(arpe[scored]):.2f}, median {np.median(arpe[scored]):.2f} deg)")
+        ax_e.axhline(np.mean(arpe[scored]), color="tab:red", ls="--", lw=0.8)
+    ax_e.set_ylabel("translation direction error [deg]", color="tab:red", fontsize=8)
+    ax_e.set_ylim(bottom=0.0)
+    ax_r = ax_e.twinx()
+    ax_r.plot(t, arre, "s-", color="tab:blue", ms=3, lw=1.0,
+              label=f"ARRE (mean {np.mean(arre):.3f}, median {np.median(arre):.3f} deg)")
+    ax_r.axhline(np.mean(arre), color="tab:blue", ls="--", lw=0.8)
+    ax_r.set_ylabel("rotation error [deg]", color="tab:blue", fontsize=8)
+    ax_r.set_ylim(bottom=0.0)
+    handles = ax_e.get_legend_handles_labels()[0] + ax_r.get_legend_handles_labels()[0]
+    ax_e.legend(handles, [h.get_label() for h in handles], fontsize=7, loc="upper right")
+    ax_e.grid(alpha=0.3)
+    ax_m.plot(t, step_cm, "o-", color="k", ms=3, lw=1.0, label="GT translation per window [cm]")
+    ax_m.set_ylabel("GT translation [cm]", fontsize=8)
+    ax_m.set_ylim(bottom=0.0)
+    ax_g = ax_m.twinx()
+    ax_g.plot(t, rot, "s--", color="tab:gray", ms=3, lw=1.0, label="GT rotation per window [deg]")
+    ax_g.set_ylabel("GT rotation [deg]", fontsize=8)
+    ax_g.set_ylim(bottom=0.0)
+    handles = ax_m.get_legend_handles_labels()[0] + ax_g.get_legend_handles_labels()[0]
+    ax_m.legend(handles, [h.get_label() for h in handles], fontsize=7, loc="upper right")
+    ax_m.set_xlabel("time [s]")
+    ax_m.grid(alpha=0.3)
+    return _save_titled(fig, path, (title + ": " if title else "") + "egomotion errors per window")

@@ -30,6 +30,7 @@ __all__ = [
     "arpe_deg",
     "arre_rad",
     "depth_errors",
+    "direction_errors_deg",
     "endpoint_error",
     "event_count_image",
     "event_mask_image",
@@ -38,6 +39,7 @@ __all__ = [
     "pose_at",
     "relative_pose",
     "rotation_angle_rad",
+    "rotation_errors_rad",
 ]
 
 
@@ -317,6 +319,12 @@ def arre_rad(R_pred, R_gt, norm: str = "angle") -> float:
         norm: "angle" (theta, the rotation angle of ``R_pred^T R_gt``) or "frobenius"
             (``||logm||_F = sqrt(2) theta``).
     """
+    return float(np.mean(rotation_errors_rad(R_pred, R_gt, norm)))
+
+
+def rotation_errors_rad(R_pred, R_gt, norm: str = "angle") -> np.ndarray:
+    """Each pair's ``||logm(R_pred^T R_gt)||`` in radians, (N,) (a 0-d array for one pair): the terms whose
+    mean is :func:`arre_rad` (same arguments and checks)."""
     rp = np.asarray(R_pred, dtype=np.float64)
     rg = np.asarray(R_gt, dtype=np.float64)
     if rp.shape != rg.shape or rp.shape[-2:] != (3, 3) or rp.ndim not in (2, 3):
@@ -326,9 +334,9 @@ def arre_rad(R_pred, R_gt, norm: str = "angle") -> float:
     _check_rotations("R_gt", rg)
     theta = rotation_angle_rad(np.swapaxes(rp, -1, -2) @ rg)
     if norm == "angle":
-        return float(np.mean(theta))
+        return theta
     if norm == "frobenius":
-        return float(np.mean(np.sqrt(2.0) * theta))
+        return np.sqrt(2.0) * theta
     raise MetricsError(f"unknown ARRE norm {norm!r}; use 'angle' or 'frobenius'")
 
 
@@ -340,6 +348,12 @@ def arpe_deg(t_pred, t_gt) -> float:
     Raises:
         MetricsError: a zero-length translation (its direction is undefined).
     """
+    return float(np.mean(direction_errors_deg(t_pred, t_gt)))
+
+
+def direction_errors_deg(t_pred, t_gt) -> np.ndarray:
+    """Each pair's angle between the translations in degrees, (N,) (a 0-d array for one pair): the terms
+    whose mean is :func:`arpe_deg` (same arguments and checks)."""
     a = np.asarray(t_pred, dtype=np.float64)
     b = np.asarray(t_gt, dtype=np.float64)
     if a.shape != b.shape or a.shape[-1] != 3 or a.ndim not in (1, 2):
@@ -358,7 +372,7 @@ def arpe_deg(t_pred, t_gt) -> float:
                            f"{int(np.sum(nb == 0))} GT)")
     # the angle as atan2(|a x b|, a . b): exact near 0 and 180 deg, where arccos of the cosine loses half the digits
     angle = np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), np.sum(a * b, axis=-1))
-    return float(np.degrees(np.mean(angle)))
+    return np.degrees(angle)
 
 
 def pose_at(pose_ts, poses, t_s) -> np.ndarray:

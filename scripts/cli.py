@@ -712,13 +712,16 @@ def _run_evaluate(args) -> int:
         print(f"  egomotion: ARPE {_fmt(e.get('arpe_deg'), 3)} deg, ARRE {_fmt(e.get('arre_rad'), 5)} rad "
               f"({e.get('arre_norm')} norm) over {e['n_windows']} windows"
               + (f" (ARPE over {e['arpe_n_windows']}: the others have no translation)" if "arpe_n_windows" in e
-                 else ""))
+                 else "")
+              + (f"; medians {_fmt(e['arpe_median_deg'], 3)} deg, {_fmt(e['arre_median_rad'], 5)} rad"
+                 if "arpe_median_deg" in e else ""))
     elif "rotation" in m:
         e = m["rotation"]
         print(f"  rotation: ARRE {_fmt(e.get('arre_rad'), 5)} rad ({e.get('arre_norm', 'angle')} norm) over "
               f"{e['n_windows']} windows"
               + ("; no ARPE: no window has both a predicted and a GT translation" if "arpe_n_windows" in e
-                 else ""))
+                 else "")
+              + (f"; median {_fmt(e['arre_median_rad'], 5)} rad" if "arre_median_rad" in e else ""))
     if "depth" in m:
         print("  depth error: " + ", ".join(f"{c} m: {_fmt(v, 3)} m" for c, v in m["depth"].items()))
     if "depth_scale_aligned" in m:

@@ -488,14 +488,26 @@ def test_egomotion_hook(seq, tmp_path):
     steps = np.array([relative_pose(gt_pose(t0), gt_pose(t1))[:3, 3] for t0, t1, *_ in windows])
     assert e0["arpe_deg"] == pytest.approx(arpe_deg(np.array(chord), steps), rel=1e-6)
     assert 0.3 < e0["arpe_deg"] < 0.5 * np.degrees(np.linalg.norm(OMEGA) * 0.04)
-    assert "figures/trajectory.png" in m["figures"]
-    assert (tmp_path / "out" / "figures" / "trajectory.png").read_bytes()[:8] == PNG
+    for name in ("trajectory", "egomotion_errors"):
+        assert f"figures/{name}.png" in m["figures"]
+        assert (tmp_path / "out" / "figures" / f"{name}.png").read_bytes()[:8] == PNG
     # doubled rotation rate: ARRE = mean |omega| (t1 - t0)
     pred2 = make_pred(tmp_path / "p2.h5", seq["data"], 1, lambda k, t0, t1: V,
                       extras={"angular_velocity_rad_per_s": 2 * w, "linear_velocity": v})
-    e2 = run(seq, pred2, tmp_path / "out2")["egomotion"]
+    m2 = run(seq, pred2, tmp_path / "out2")
+    e2 = m2["egomotion"]
     durations = np.array([t1 - t0 for t0, t1, *_ in windows])
     assert e2["arre_rad"] == pytest.approx(np.linalg.norm(OMEGA) * durations.mean(), rel=1e-6)
+    assert e2["arre_median_rad"] == pytest.approx(np.linalg.norm(OMEGA) * np.median(durations), rel=1e-6)
+    # each window's own errors, and the GT motion they are measured on, in its record
+    recs = m2["windows"]
+    assert [r["k"] for r in recs] == list(range(16))
+    np.testing.assert_allclose([r["arre_rad"] for r in recs], np.linalg.norm(OMEGA) * durations, rtol=1e-6)
+    np.testing.assert_allclose([r["gt_rotation_rad"] for r in recs], np.linalg.norm(OMEGA) * durations, rtol=1e-6)
+    steps_m = np.linalg.norm(steps, axis=1)
+    np.testing.assert_allclose([r["gt_translation_m"] for r in recs], steps_m, rtol=1e-9)
+    assert np.mean([r["arpe_deg"] for r in recs]) == pytest.approx(e2["arpe_deg"], rel=1e-12)
+    assert np.median([r["arpe_deg"] for r in recs]) == pytest.approx(e2["arpe_median_deg"], rel=1e-12)
     res = load_results([tmp_path / "out2"])
     assert res.egomotion[0].results["seq"][1] == pytest.approx(e2["arre_rad"])
     # rotation only: no ARPE; its egomotion row has the ARRE and an empty ARPE cell
@@ -513,8 +525,11 @@ def test_egomotion_hook(seq, tmp_path):
     v4[::2] = 0.0
     pred4 = make_pred(tmp_path / "p4.h5", seq["data"], 1, lambda k, t0, t1: V,
                       extras={"angular_velocity_rad_per_s": 2 * w, "linear_velocity": v4 + 0.1 * (v4 != 0)})
-    e4 = run(seq, pred4, tmp_path / "out4")["egomotion"]
+    m4 = run(seq, pred4, tmp_path / "out4")
+    e4 = m4["egomotion"]
     assert e4["n_windows"] == 16 and e4["arpe_n_windows"] == 8
+    assert [r["arpe_deg"] is None for r in m4["windows"]] == [k % 2 == 0 for k in range(16)]
+    assert all(r["arre_rad"] > 0 for r in m4["windows"])
     assert e4["arre_rad"] == pytest.approx(e2["arre_rad"])
     with MvsecGT(seq["gt"]) as g:
         pts, poses = g.pose_ts, g.poses()
@@ -528,7 +543,8 @@ def test_egomotion_hook(seq, tmp_path):
     m5 = run(seq, pred5, tmp_path / "out5")
     assert "egomotion" not in m5
     assert m5["rotation"] == {"arre_rad": pytest.approx(e2["arre_rad"]), "arre_norm": "angle", "n_windows": 16,
-                              "arpe_n_windows": 0}
+                              "arre_median_rad": pytest.approx(e2["arre_median_rad"]), "arpe_n_windows": 0}
+    assert all(r["arpe_deg"] is None for r in m5["windows"])
 
 
 def test_depth_hook(seq, tmp_path):

@@ -20,6 +20,7 @@ from eval.figures import (  # noqa: E402
     add_color_wheel_inset,
     flow_panel,
     save_depth_figure,
+    save_egomotion_errors_figure,
     save_flow_figure,
     save_trajectory_figure,
     save_window_figure,
@@ -115,6 +116,24 @@ def test_flow_figure_and_trajectory(tmp_path):
     gt_xyz = np.stack([s, np.sin(s), 0.1 * s], 1)
     check_png(save_trajectory_figure(tmp_path / "t.png", gt_xyz, gt_xyz + 0.01, t_s=100 + s))
     check_png(save_trajectory_figure(tmp_path / "t2.png", gt_xyz, gt_xyz))
+
+
+def test_egomotion_errors_figure(tmp_path):
+    t = 1000.0 + 0.125 * np.arange(12)
+    arpe = np.linspace(1.0, 30.0, 12)
+    arpe[3] = np.nan  # a window whose translation is not scored
+    args = (arpe, np.full(12, 0.002), np.linspace(0.01, 0.05, 12), np.full(12, 0.03))
+    check_png(save_egomotion_errors_figure(tmp_path / "e.png", t, *args, title="toy"))
+    check_png(save_egomotion_errors_figure(tmp_path / "n.png", t[:1], [np.nan], [0.0], [0.0], [0.0]))
+    with pytest.raises(FigureError, match=r"arre_rad: expected shape \(12,\)"):
+        save_egomotion_errors_figure(tmp_path / "x.png", t, arpe, [0.1], *args[2:])
+    with pytest.raises(FigureError, match="arre_rad: holds NaN/inf"):
+        save_egomotion_errors_figure(tmp_path / "x.png", t, arpe, np.full(12, np.nan), *args[2:])
+    with pytest.raises(FigureError, match="arpe_deg: holds inf"):
+        save_egomotion_errors_figure(tmp_path / "x.png", t, np.full(12, np.inf), *args[1:])
+    with pytest.raises(FigureError, match="t_s"):
+        save_egomotion_errors_figure(tmp_path / "x.png", [], [], [], [], [])
+    assert not (tmp_path / "x.png").exists()
 
 
 def test_depth_figure_error_panel(tmp_path, monkeypatch):

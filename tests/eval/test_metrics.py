@@ -13,6 +13,7 @@ from eval.metrics import (
     arpe_deg,
     arre_rad,
     depth_errors,
+    direction_errors_deg,
     endpoint_error,
     event_count_image,
     event_mask_image,
@@ -21,6 +22,7 @@ from eval.metrics import (
     pose_at,
     relative_pose,
     rotation_angle_rad,
+    rotation_errors_rad,
 )
 from eval.protocols import (
     EVALUATED_SECTIONS,
@@ -344,6 +346,30 @@ def test_arpe_cases():
         arre_rad(bad, np.eye(3))
     with pytest.raises(MetricsError, match="no rotations to score"):
         arre_rad(np.zeros((0, 3, 3)), np.zeros((0, 3, 3)))
+
+
+def test_per_window_errors_against_naive():
+    """The per-window terms of ARPE / ARRE against a naive arccos / logm, and their means are the metrics."""
+    rng = np.random.default_rng(5)
+    a, b = rng.normal(size=(50, 3)), rng.normal(size=(50, 3))
+    naive = np.degrees(np.arccos(np.clip(np.sum(a * b, 1) / np.linalg.norm(a, axis=1) / np.linalg.norm(b, axis=1),
+                                         -1, 1)))
+    each = direction_errors_deg(a, b)
+    assert each.shape == (50,)
+    np.testing.assert_allclose(each, naive, atol=1e-6)
+    assert arpe_deg(a, b) == pytest.approx(np.mean(naive), rel=1e-9)
+    one = direction_errors_deg([1, 0, 0], [0, 0, 3])
+    assert one.shape == () and float(one) == pytest.approx(90.0)
+    Rp = np.stack([rot(rng.normal(size=3), th) for th in rng.uniform(0.01, 3.0, 20)])
+    Rg = np.stack([rot(rng.normal(size=3), th) for th in rng.uniform(0.01, 3.0, 20)])
+    theta = np.array([np.linalg.norm(logm(p.T @ g).real) / np.sqrt(2) for p, g in zip(Rp, Rg, strict=True)])
+    np.testing.assert_allclose(rotation_errors_rad(Rp, Rg), theta, rtol=1e-7)
+    np.testing.assert_allclose(rotation_errors_rad(Rp, Rg, "frobenius"), np.sqrt(2) * theta, rtol=1e-7)
+    assert arre_rad(Rp, Rg) == pytest.approx(np.mean(theta), rel=1e-7)
+    with pytest.raises(MetricsError, match="zero translations"):
+        direction_errors_deg([[1, 0, 0], [0, 0, 0]], [[1, 0, 0], [1, 0, 0]])
+    with pytest.raises(MetricsError, match="not rotations"):
+        rotation_errors_rad(2 * Rp, Rg)
 
 
 def test_relative_pose_and_interpolation():

@@ -47,7 +47,8 @@ def test_rotation_solve_and_evaluate(sim, tmp_path, capsys):
     ok = np.array(res.status) == "ok"
     assert m["rotation"]["n_windows"] == ok.sum() >= len(res) - 1
     assert m["rotation"]["arre_rad"] < 0.005
-    assert f"rotation: ARRE {m['rotation']['arre_rad']:.5f} rad (angle norm) over {ok.sum()} windows" in stdout
+    assert (f"rotation: ARRE {m['rotation']['arre_rad']:.5f} rad (angle norm) over {ok.sum()} windows; "
+            f"median {m['rotation']['arre_median_rad']:.5f} rad") in stdout
     # against zero rotation on the same windows (cmax baseline's rotation): measured 0.0040 against 0.0091
     # rad (the rotation here is small: the 0.005 bound alone would pass a solve that found half of it)
     base = tmp_path / "zero.h5"

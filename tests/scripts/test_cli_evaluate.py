@@ -11,7 +11,7 @@ import pytest
 from cmax.mvsec import MvsecData
 from eval.mvsec_gt import MvsecGT
 from scripts.cli import main
-from tests.eval.test_evaluate import PNG, V, make_pred, make_sequence
+from tests.eval.test_evaluate import PNG, V, body_velocities, make_pred, make_sequence
 
 
 def cli(capsys, *argv):
@@ -39,6 +39,25 @@ def test_evaluate_end_to_end(evaluated):
     m = json.loads((out / "metrics.json").read_text())
     assert m["method"] == "ours" and m["sequence_metrics"]["aee"] == pytest.approx(1.0, abs=1e-3)
     assert (out / m["figures"][0]).read_bytes()[:8] == PNG
+
+
+def test_evaluate_prints_the_egomotion_means_and_medians(tmp_path, capsys):
+    seq = make_sequence(tmp_path)
+    with MvsecData(seq["data"]) as d:
+        windows = d.frame_windows(1)
+    w, v = body_velocities(windows)
+    v[3] = v[3] + 0.5 * np.linalg.norm(v[3]) * np.array([0.0, 0.0, 1.0])  # one window's direction off
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V,
+                     extras={"angular_velocity_rad_per_s": w, "linear_velocity": v})
+    rc, stdout, err = cli(capsys, "evaluate", "--data", seq["data"], "--gt", seq["gt"], "--pred", pred, "--dt", 1,
+                          "--out", tmp_path / "ev", "--no-progress", "--all-windows", "--figures", 0)
+    assert rc == 0, err
+    m = json.loads((tmp_path / "ev" / "metrics.json").read_text())
+    e = m["egomotion"]
+    assert e["arpe_deg"] > 1.0 and e["arpe_median_deg"] < 1e-3  # the mean is the off window's, the median not
+    assert (f"egomotion: ARPE {e['arpe_deg']:.3f} deg, ARRE {e['arre_rad']:.5f} rad (angle norm) over 16 windows; "
+            f"medians {e['arpe_median_deg']:.3f} deg, {e['arre_median_rad']:.5f} rad") in stdout
+    assert max(m["windows"], key=lambda r: r["arpe_deg"])["k"] == 3
 
 
 def test_tables_prints_the_method_row(evaluated, tmp_path, capsys):
