@@ -12,6 +12,8 @@ import re
 import time
 from pathlib import Path
 
+import numpy as np
+
 from eval.simulator import simulate
 from scripts.cli import main as cli
 
@@ -19,8 +21,8 @@ __all__ = ["add_variant_options", "sequence", "sequence_name", "solve_and_evalua
 
 
 def add_variant_options(p: argparse.ArgumentParser) -> None:
-    """The options that make a solver variant: ``--min-window-events``, ``--smooth-velocity``, ``--set`` and
-    ``--tag``."""
+    """The options that make a solver variant: ``--min-window-events``, ``--smooth-velocity``, ``--set``,
+    ``--gyro`` / ``--gyro-bias`` and ``--tag``."""
     p.add_argument("--min-window-events", type=int, default=0, metavar="N",
                    help="cmax solve's --min-window-events (default 0: off)")
     p.add_argument("--smooth-velocity", type=float, default=None, metavar="SIGMA_S",
@@ -28,6 +30,10 @@ def add_variant_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", dest="settings",
                    help="cmax solve's --set (repeatable)")
     p.add_argument("--tag", default="", help="added to the result files' names (to keep variants apart)")
+    p.add_argument("--gyro", action="store_true",
+                   help="cmax solve's --gyro (egomotion methods: the rotation from the simulator's ideal IMU)")
+    p.add_argument("--gyro-bias", type=float, nargs=3, default=None, metavar=("WX", "WY", "WZ"),
+                   help="cmax solve's --gyro-bias (with --gyro: a miscalibrated gyroscope, rad/s)")
     p.add_argument("--lens", choices=("pinhole", "mvsec"), default="pinhole",
                    help="the simulated cameras' lenses (cmax simulate --lens; default pinhole); mvsec: MVSEC's "
                         "fisheye, the sequences named sim_SCENE_sK_mvsec, solved with --rectify")
@@ -35,8 +41,8 @@ def add_variant_options(p: argparse.ArgumentParser) -> None:
 
 def variant(args) -> tuple[list, str]:
     """(the ``cmax solve`` arguments of :func:`add_variant_options`' options, the suffix of the result files'
-    names: ``_mweN`` with ``--min-window-events N``, ``_svS`` with ``--smooth-velocity S``, then ``_TAG``);
-    SystemExit naming a bad option."""
+    names: ``_mweN`` with ``--min-window-events N``, ``_svS`` with ``--smooth-velocity S``, ``_gyro`` with
+    ``--gyro`` (``_gyroB`` with a bias of norm B rad/s), then ``_TAG``); SystemExit naming a bad option."""
     if args.min_window_events < 0:
         raise SystemExit(f"--min-window-events must be >= 0, got {args.min_window_events}")
     if args.tag and not re.fullmatch(r"[A-Za-z0-9_.-]+", args.tag):
@@ -49,8 +55,16 @@ def variant(args) -> tuple[list, str]:
         solve_args += ["--smooth-velocity", smooth]
     for item in args.settings:
         solve_args += ["--set", item]
+    gyro, bias = getattr(args, "gyro", False), getattr(args, "gyro_bias", None)
+    if bias is not None and not gyro:
+        raise SystemExit("--gyro-bias needs --gyro")
+    if gyro:
+        solve_args.append("--gyro")
+        if bias is not None:
+            solve_args += ["--gyro-bias", *bias]
+    gyro_tag = ("" if not gyro else "_gyro" if bias is None else f"_gyro{float(np.linalg.norm(bias)):g}")
     suffix = ((f"_mwe{args.min_window_events}" if args.min_window_events else "")
-              + (f"_sv{smooth:g}" if smooth is not None else "") + (f"_{args.tag}" if args.tag else ""))
+              + (f"_sv{smooth:g}" if smooth is not None else "") + gyro_tag + (f"_{args.tag}" if args.tag else ""))
     return solve_args, suffix
 
 

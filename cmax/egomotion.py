@@ -34,6 +34,10 @@ a set of inverse depths, scored per depth patch) picking the starting direction 
 inverse depths. From the sweep's start the refinement ended in a worse minimum of the same objective on
 most simulated driving windows (measured: see :class:`EgomotionConfig`).
 
+**A known rotation** (``EgomotionSolver(..., rotation_source=...)``, :mod:`cmax.gyro`): each window's ``w``
+is given (a gyroscope's mean rate) and held fixed through the start (the rigid fit is to the patch flow
+less that rotation's field; the sweep keeps it) and the refinement, which then solves ``v`` and the depth.
+
 **Monocular scale convention:** ``|v| = 1`` (a unit vector: only the direction is observable); the
 inverse depth is then in units of 1 / (distance travelled per second), i.e. ``rho_true |v_true|``,
 stored as ``inverse_depth`` with the file attribute ``inverse_depth_unit`` saying so
@@ -55,6 +59,7 @@ from ._config import check_field_types
 from .camera import CameraError, PinholeCamera
 from .events import Events, check_window, distinct_pixels
 from .fused_bfgs import minimize_linear_field
+from .gyro import NO_GYRO
 from .motion_models import DenseRigidBasis, RigidField, RotationField, rotation_basis
 from .patch_flow import PatchFlowConfig, PatchFlowSolver, _blas_controller
 from .patch_model import PatchGrid
@@ -214,8 +219,8 @@ class EgomotionResult:
         stored as ``inverse_depth``); see :meth:`extra_arrays`.
     loss_before / loss_after: timestamp loss at zero motion and at the solution (full resolution,
         divided by the touched cells at zero motion).
-    status: "ok", "no_motion" (velocities zero), "too_few_events", "too_few_pixels", "zero_duration", or a
-        stereo flag.
+    status: "ok", "no_motion" (velocities zero), "too_few_events", "too_few_pixels", "zero_duration",
+        "no_gyro" (a ``rotation_source`` without a rotation for the window), or a stereo flag.
     """
 
     t0_s: float
@@ -456,6 +461,32 @@ class EgomotionSolver(RotationSolver):
     method = "egomotion"
     _patch_flow: PatchFlowSolver | None = None
 
+    def __init__(self, camera: PinholeCamera, config: EgomotionConfig = EgomotionConfig(),
+                 rotation_source=None) -> None:
+        """``rotation_source``: None (the default: ``w`` is solved), or a callable ``(t0_s, t1_s) -> (3,)``
+        angular velocity in rad/s in this camera's frame, or None where it has none for the window (such
+        as :class:`cmax.gyro.GyroRotation`): each window's ``w`` is then that, held fixed, and only ``v`` and
+        the depth are solved; a window it has no rotation for is flagged :data:`cmax.gyro.NO_GYRO`."""
+        super().__init__(camera, config)
+        if rotation_source is not None and not callable(rotation_source):
+            raise TypeError(f"rotation_source must be callable (t0_s, t1_s) -> (3,) rad/s or None, got "
+                            f"{type(rotation_source).__name__}")
+        self.rotation_source = rotation_source
+
+    def known_rotation(self, t0_s: float, t1_s: float) -> np.ndarray | None:
+        """The window's angular velocity (3,) rad/s from ``rotation_source``; None without one or where it
+        has none. A value that is not three finite numbers is an error naming the window."""
+        if self.rotation_source is None:
+            return None
+        rate = self.rotation_source(t0_s, t1_s)
+        if rate is None:
+            return None
+        rate = np.asarray(rate, dtype=np.float64)
+        if rate.shape != (3,) or not np.all(np.isfinite(rate)):
+            raise ValueError(f"rotation_source gave {rate.tolist()} for the window [{t0_s!r}, {t1_s!r}); "
+                             "expected three finite rad/s values")
+        return rate
+
     def _rho_max(self) -> float:
         """Inverse depth (per window, |v| = 1) whose translational flow reaches the canvas margin at the
         image corners."""
@@ -464,9 +495,9 @@ class EgomotionSolver(RotationSolver):
         corner = 1.0 + float(np.hypot(max(cam.cx, w - 1 - cam.cx) / cam.fx, max(cam.cy, h - 1 - cam.cy) / cam.fy))
         return float(self.config.canvas_margin_px) / (max(cam.fx, cam.fy) * corner)
 
-    def _sweep(self, win: _Window, omega: np.ndarray, grid: PatchGrid, counter):
+    def _sweep(self, win: _Window, omega: np.ndarray, grid: PatchGrid, counter, fixed_rotation: bool = False):
         """Plane sweep: the ``rigid_starts`` best (w (3,), direction (3,), per-patch inverse depth
-        (gh, gw)), per window units."""
+        (gh, gw)), per window units. ``fixed_rotation``: every candidate keeps ``omega`` as it is."""
         c = self.config
         cam = self.camera
         level, xs, ys = self._level(win, grid, c.sweep_scale, c.sweep_max_events)
@@ -474,8 +505,8 @@ class EgomotionSolver(RotationSolver):
         base = sphere_directions(c.num_directions)
         # each direction twice: with the solved rotation as it is, and with the rotation that the
         # translation itself explains at the image centre taken off (see below)
-        dirs = np.concatenate([base, base])
-        alpha = np.repeat([0.0, 1.0], base.shape[0])
+        dirs = base if fixed_rotation else np.concatenate([base, base])
+        alpha = np.zeros(base.shape[0]) if fixed_rotation else np.repeat([0.0, 1.0], base.shape[0])
         rhos = np.array(c.sweep_flows_px) / max(cam.fx, cam.fy)
         ru, rv = field.bu @ omega, field.bv @ omega
         # a translation d at inverse depth rho moves the image centre as the rotation rho (-d_y, d_x, 0):
@@ -502,12 +533,15 @@ class EgomotionSolver(RotationSolver):
             starts.append((omega - float(np.median(rho)) * comp[d], dirs[d], rho.reshape(grid.grid_shape)))
         return starts
 
-    def _rigid_levels(self, win: _Window, omega, direction, rho, counter, levels=None, prev_grid=None):
+    def _rigid_levels(self, win: _Window, omega, direction, rho, counter, levels=None, prev_grid=None,
+                      fixed_rotation: bool = False):
         """Joint L-BFGS over theta = (w (3), m (3), rho (P)) with v = m / |m| (|v| = 1 per window), on the
-        depth levels ``levels`` (indices, default all); returns (w, v, rho, grid, iterations, objective)."""
+        depth levels ``levels`` (indices, default all); returns (w, v, rho, grid, iterations, objective).
+        ``fixed_rotation``: ``w`` is held at ``omega`` (its bounds shut on it)."""
         c = self.config
         cam = self.camera
-        bounds_w = self._omega_bounds()
+        bounds_w = ([(float(a), float(a)) for a in np.asarray(omega, np.float64)] if fixed_rotation
+                    else self._omega_bounds())
         rmax = self._rho_max()
         its = 0
         fun_value = float("nan")
@@ -567,9 +601,11 @@ class EgomotionSolver(RotationSolver):
                 dither_seed=c.dither_seed))
         return self._patch_flow
 
-    def _flow_start(self, events: Events, t0_s: float, t1_s: float, win: _Window, counter):
+    def _flow_start(self, events: Events, t0_s: float, t1_s: float, win: _Window, counter, known=None):
         """(w, direction, per-patch inverse depth on the first depth grid, patch-flow iterations) from the
-        rigid fit to the window's patch flow (per window units), or None where that is not available."""
+        rigid fit to the window's patch flow (per window units), or None where that is not available.
+        ``known``: the window's rotation (rad per window): the fit is to the flow less its rotational
+        field, and ``w`` is ``known``."""
         c = self.config
         flow = self._flow_solver().solve(events, t0_s, t1_s)
         counter[0] += flow.evaluations
@@ -591,6 +627,9 @@ class EgomotionSolver(RotationSolver):
         yc = np.minimum((iy + 0.5) * size - 0.5, h - 1.0)
         du = flow.patch_flow_px_per_s[0].ravel()[keep] * win.duration
         dv = flow.patch_flow_px_per_s[1].ravel()[keep] * win.duration
+        if known is not None:
+            bu, bv = rotation_basis(self.camera, xc, yc)
+            du, dv = du - bu @ known, dv - bv @ known
         fit = fit_rigid_to_flow(self.camera, xc, yc, du, dv, num_directions=c.init_directions)
         # the first depth grid's inverse depths: the mean over the fitted points nearest each centre
         grid = PatchGrid(self.shape, float(c.depth_patch_sizes[0]), "bilinear")
@@ -602,7 +641,7 @@ class EgomotionSolver(RotationSolver):
         cnt = np.bincount(owner, minlength=dh * dw)
         rho = np.where(cnt > 0, num / np.maximum(cnt, 1), np.nan)
         rho = np.where(np.isfinite(rho), rho, np.nanmedian(rho)).reshape(dh, dw)
-        return fit.omega, fit.direction, rho, flow.iterations
+        return (fit.omega if known is None else known), fit.direction, rho, flow.iterations
 
     def _solve(self, events: Events, t0_s: float, t1_s: float) -> EgomotionResult:
         start = time.perf_counter()
@@ -610,13 +649,21 @@ class EgomotionSolver(RotationSolver):
         if isinstance(win, str):
             return self._flagged(win, len(events), start, t0_s, t1_s)
         counter = [0]
-        init = self._flow_start(events, t0_s, t1_s, win, counter) if self.config.rigid_init == "flow" else None
+        known = None
+        if self.rotation_source is not None:
+            rate = self.known_rotation(t0_s, t1_s)
+            if rate is None:
+                return self._flagged(NO_GYRO, len(events), start, t0_s, t1_s)
+            known = rate * win.duration  # rad per window
+        fixed = known is not None
+        init = (self._flow_start(events, t0_s, t1_s, win, counter, known) if self.config.rigid_init == "flow"
+                else None)
         if init is not None:
             w0, d0, r0, its = init
-            omega, vel, rho, grid, its2 = self._rigid_levels(win, w0, d0, r0, counter)[:5]
+            omega, vel, rho, grid, its2 = self._rigid_levels(win, w0, d0, r0, counter, fixed_rotation=fixed)[:5]
         else:
-            omega, its = self._solve_rotation(win, counter)
-            omega, vel, rho, grid, its2 = self._solve_rigid(win, omega, counter)[:5]
+            omega, its = (known, 0) if fixed else self._solve_rotation(win, counter)
+            omega, vel, rho, grid, its2 = self._solve_rigid(win, omega, counter, fixed)[:5]
         full, xs, ys, _ = self._full_loss(win)
         zero = np.zeros(xs.shape[0])
         before = full(zero, zero)
@@ -633,19 +680,21 @@ class EgomotionSolver(RotationSolver):
         return EgomotionResult(float(t0_s), float(t1_s), flow, w_s, vel, rho_s.astype(np.float32), before, after,
                                its + its2, counter[0], time.perf_counter() - start, status, len(events))
 
-    def _solve_rigid(self, win: _Window, omega: np.ndarray, counter):
+    def _solve_rigid(self, win: _Window, omega: np.ndarray, counter, fixed_rotation: bool = False):
         c = self.config
         grid0 = PatchGrid(self.shape, float(c.depth_patch_sizes[0]), "bilinear")
-        starts = self._sweep(win, omega, grid0, counter)
+        starts = self._sweep(win, omega, grid0, counter, fixed_rotation)
         # the first depth level from each start; the rest from the best (the rotation / translation
         # ambiguity leaves several close minima; the lowest objective wins)
-        firsts = [self._rigid_levels(win, w0, d, r, counter, levels=[0]) for w0, d, r in starts]
+        firsts = [self._rigid_levels(win, w0, d, r, counter, levels=[0], fixed_rotation=fixed_rotation)
+                  for w0, d, r in starts]
         best = min(firsts, key=lambda f: f[5])
         its = sum(f[4] for f in firsts)
         if len(c.depth_patch_sizes) == 1:
             return best[:4] + (its,)
         w, v, r, g, it, _ = self._rigid_levels(win, best[0], best[1], best[2], counter,
-                                               levels=range(1, len(c.depth_patch_sizes)), prev_grid=best[3])
+                                               levels=range(1, len(c.depth_patch_sizes)), prev_grid=best[3],
+                                               fixed_rotation=fixed_rotation)
         return w, v, r, g, its + it
 
 

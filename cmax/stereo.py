@@ -256,7 +256,7 @@ class StereoEgomotionSolver:
                  refine_search_flow_px: tuple = (0.5, 1.5, 4.0), refine_search_keep: int = 3,
                  refine_search_events: int = 7500, refine_search_separation_deg: float = 20.0,
                  refine_right_weight: float = 1.0, static_depth: bool = True,
-                 refine_depth_sampling: str = "pixel") -> None:
+                 refine_depth_sampling: str = "pixel", rotation_source=None) -> None:
         config = EgomotionConfig() if config is None else config
         speeds_m_per_s = DEFAULT_SPEEDS_M_PER_S if speeds_m_per_s is None else speeds_m_per_s
         if left.sensor_size != right.sensor_size:
@@ -272,7 +272,8 @@ class StereoEgomotionSolver:
         self.config = config
         self.speeds = speeds
         self.blur_px = float(blur_px)
-        self.mono = EgomotionSolver(left, config)
+        # a known rotation (cmax.gyro) holds w fixed in the monocular solve and in the motion refinement
+        self.mono = EgomotionSolver(left, config, rotation_source=rotation_source)
         self.patch_px = int(patch_px)
         if self.patch_px < 4:
             raise ValueError(f"patch_px must be >= 4, got {patch_px}")
@@ -676,7 +677,8 @@ class StereoEgomotionSolver:
         # px of translational flow per metre per window at the scored events, for every direction
         mag = np.hypot(wu[:, 3:] @ self._directions.T, wv[:, 3:] @ self._directions.T) / level.scale
         per_metre = np.median(mag, axis=0)
-        rotations = [here[:3], np.zeros(3)] if np.any(here[:3]) else [here[:3]]
+        rotations = ([here[:3], np.zeros(3)] if np.any(here[:3]) and self.mono.rotation_source is None
+                     else [here[:3]])
         cands, scores = [], []
         for d, m in zip(self._directions, per_metre, strict=True):
             if not m > 0:
@@ -722,6 +724,8 @@ class StereoEgomotionSolver:
         start = np.concatenate([np.asarray(omega, np.float64), np.asarray(vel, np.float64)]) * duration
         lo = np.array([b[0] if b[0] is not None else -np.inf for b in bounds])
         start = np.clip(start, lo, -lo)
+        if self.mono.rotation_source is not None:  # a known rotation: w held at the start's, only v refined
+            bounds[:3] = [(float(a), float(a)) for a in start[:3]]
         f0 = fun(start)[0]
         best = None
 

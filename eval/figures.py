@@ -362,7 +362,7 @@ def save_egomotion_errors_figure(path: str | os.PathLike, t_s, arpe_deg, arre_ra
     ax_r.set_ylabel("rotation error [deg]", color="tab:blue", fontsize=8)
     ax_r.set_ylim(bottom=0.0)
     handles = ax_e.get_legend_handles_labels()[0] + ax_r.get_legend_handles_labels()[0]
-    ax_e.legend(handles, [h.get_label() for h in handles], fontsize=7, loc="upper right")
+    ax_e.legend(handles, [h.get_label() for h in handles], fontsize=7, loc="best")
     ax_e.grid(alpha=0.3)
     ax_m.plot(t, step_cm, "o-", color="k", ms=3, lw=1.0, label="GT translation per window [cm]")
     ax_m.set_ylabel("GT translation [cm]", fontsize=8)
@@ -372,7 +372,7 @@ def save_egomotion_errors_figure(path: str | os.PathLike, t_s, arpe_deg, arre_ra
     ax_g.set_ylabel("GT rotation [deg]", fontsize=8)
     ax_g.set_ylim(bottom=0.0)
     handles = ax_m.get_legend_handles_labels()[0] + ax_g.get_legend_handles_labels()[0]
-    ax_m.legend(handles, [h.get_label() for h in handles], fontsize=7, loc="upper right")
+    ax_m.legend(handles, [h.get_label() for h in handles], fontsize=7, loc="best")
     ax_m.set_xlabel("time [s]")
     ax_m.grid(alpha=0.3)
     return _save_titled(fig, path, (title + ": " if title else "") + "egomotion errors per window")

@@ -178,6 +178,14 @@ def _add_solve(p: argparse.ArgumentParser) -> None:
                    help="stereo-egomotion (matching): where the motion refinement reads each event's inverse depth "
                         "off the matched map; pixel (default: at the event's own pixel) or reference (where the "
                         "matching's flow put the event at the map's time)")
+    p.add_argument("--gyro", action="store_true",
+                   help="egomotion / stereo-egomotion: take each window's angular velocity from the file's "
+                        "gyroscope (davis/<camera>/imu, its mean over the window, turned into the camera frame "
+                        "by the calibration's T_cam_imu and, with --rectify, its rectification), held fixed: "
+                        "only the linear velocity and the depth are solved (cmax.gyro); windows the IMU "
+                        "does not cover are flagged no_gyro")
+    p.add_argument("--gyro-bias", type=float, nargs=3, default=None, metavar=("WX", "WY", "WZ"),
+                   help="with --gyro: the gyroscope's bias in rad/s (IMU frame), subtracted (default 0)")
     p.add_argument("--stereo-max-offset-ms", type=float, default=None, metavar="MS",
                    help="stereo-egomotion: refuse a file whose right camera's event rate clearly follows the "
                         "left's more than MS ms apart (a clock offset; cmax.stereo_sync; default "
@@ -284,10 +292,13 @@ def _egomotion_solver(args, source):
         config = EgomotionConfig() if args.rigid_init is None else EgomotionConfig(rigid_init=args.rigid_init)
         config = _with_settings(config, args.settings)
         attrs = {"solver": config.to_attrs(), "calibration_file": str(path.resolve())}
+        gyro = _gyro_rotation(args, source, calib, camera_name) if args.gyro else None
+        if gyro is not None:
+            attrs["rotation_source"] = {**gyro.settings(), "imu_camera": camera_name}
         if args.method == "rotation":
             solver = RotationSolver(cam, config)
         elif args.method == "egomotion":
-            solver = EgomotionSolver(cam, config)
+            solver = EgomotionSolver(cam, config, rotation_source=gyro)
             attrs["linear_velocity_unit"] = "unit vector (direction only; monocular scale |v| = 1)"
             attrs["inverse_depth_unit"] = RELATIVE_INVERSE_DEPTH_UNIT
         else:
@@ -308,7 +319,8 @@ def _egomotion_solver(args, source):
                 extra["match_radius"], extra["match_shift_window"] = MATCH_WINDOWS[args.stereo_match_window]
             if args.stereo_depth_sampling is not None:
                 extra["refine_depth_sampling"] = args.stereo_depth_sampling
-            solver = StereoEgomotionSolver(cam, right_cam, right, config, depth_method=args.stereo_depth, **extra)
+            solver = StereoEgomotionSolver(cam, right_cam, right, config, depth_method=args.stereo_depth,
+                                           rotation_source=gyro, **extra)
             attrs["stereo"] = solver.settings()
             attrs["linear_velocity_unit"] = "m/s"
             attrs["inverse_depth_unit"] = METRIC_INVERSE_DEPTH_UNIT
@@ -331,6 +343,42 @@ def _egomotion_solver(args, source):
     if args.flicker_filter:  # on the raw events: flicker is a property of raw pixels
         solver = FlickerFiltered(solver, args.flicker_hz)
     return solver, attrs
+
+
+def _gyro_rotation(args, source, calib, camera_name: str):
+    """The :class:`cmax.gyro.GyroRotation` of ``--gyro``: the camera's IMU samples of the MVSEC file, turned
+    into the frame the solver estimates in (``T_cam_imu`` of the camera's calibration entry, identity where
+    it has none, with a note; with ``--rectify`` its rectification rotation too), with Kalibr's
+    ``timeshift_cam_imu`` and ``--gyro-bias``."""
+    from cmax.gyro import GyroError, GyroRotation
+
+    if not isinstance(source, MvsecData):
+        raise CliError(f"--gyro needs an MVSEC file with the camera's IMU (davis/{camera_name}/imu, imu_ts); "
+                       f"{args.events} is not one")
+    imu = source.imu()
+    if imu is None:
+        raise CliError(f"--gyro: {source.path} has no davis/{camera_name}/imu and imu_ts")
+    key = "cam1" if camera_name == "right" else "cam0"
+    T = calib.extras.get("T_cam_imu")
+    if T is None:
+        print(f"cmax: note: --gyro: the calibration's {key} has no T_cam_imu; the IMU is taken to be in the "
+              "camera's frame (as the simulator writes it)", file=sys.stderr)
+        R = np.eye(3)
+    else:
+        try:
+            R = np.asarray(T, dtype=np.float64)[:3, :3]
+        except (ValueError, TypeError, IndexError) as exc:
+            raise CliError(f"--calib: {key}.T_cam_imu is not a 4 x 4 transform: {exc}") from exc
+    if args.rectify:
+        if calib.rectification_matrix is None:
+            raise CliError(f"--gyro with --rectify needs {key}'s rectification_matrix (the rectified frame's "
+                           "rotation) in the calibration")
+        R = np.asarray(calib.rectification_matrix, dtype=np.float64) @ R
+    shift = calib.extras.get("timeshift_cam_imu", 0.0)
+    try:
+        return GyroRotation(imu[0], imu[1], rotation=R, bias=args.gyro_bias, time_shift_s=float(shift))
+    except (GyroError, TypeError, ValueError) as exc:
+        raise CliError(f"--gyro: {source.path}: {exc}") from exc
 
 
 def _note_distortion(calib) -> None:
@@ -416,6 +464,14 @@ def _check_solve_args(args) -> None:
         raise CliError("--calib applies to the egomotion methods (--method rotation|egomotion|stereo-egomotion)")
     if args.rigid_init is not None and args.method not in ("egomotion", "stereo-egomotion"):
         raise CliError("--rigid-init applies to --method egomotion|stereo-egomotion")
+    if args.gyro and args.method not in ("egomotion", "stereo-egomotion"):
+        raise CliError("--gyro applies to --method egomotion|stereo-egomotion (the rotation solve would only "
+                       "return the gyroscope's rate)")
+    if args.gyro_bias is not None:
+        if not args.gyro:
+            raise CliError("--gyro-bias needs --gyro")
+        if not all(math.isfinite(b) for b in args.gyro_bias):
+            raise CliError(f"--gyro-bias must be three finite rad/s values, got {args.gyro_bias}")
     if args.smooth_velocity is not None:
         if args.method not in ("egomotion", "stereo-egomotion"):
             raise CliError("--smooth-velocity applies to --method egomotion|stereo-egomotion (the methods with a "

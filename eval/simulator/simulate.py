@@ -485,6 +485,11 @@ def _calibration(rig: StereoRig, lenses: dict | None = None):
     if lenses is not None:
         left, right = lenses["left"].calibration, lenses["right"].calibration
         right = replace(right, T_cn_cnm1=stereo_extrinsics_from_rectification(left, right))
+        # the IMU is written in the rectified left camera's frame: from it to the raw left camera is R^T
+        # (R: raw -> rectified), as a real camchain's T_cam_imu maps the IMU into the raw camera
+        T_cam_imu = np.eye(4)
+        T_cam_imu[:3, :3] = np.asarray(left.rectification_matrix, dtype=np.float64).T
+        left = replace(left, extras={**left.extras, "T_cam_imu": T_cam_imu.tolist()})
         return StereoCalibration(left, right)
     cam = rig.camera
     P_left = np.array([[cam.f, 0.0, cam.cx, 0.0], [0.0, cam.f, cam.cy, 0.0], [0.0, 0.0, 1.0, 0.0]])

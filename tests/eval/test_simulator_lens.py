@@ -299,6 +299,34 @@ def test_solve_rectify_on_a_fisheye_recording(fisheye_files, tmp_path, capsys):
     assert m["depth"]["10"] < 0.6 * base["depth"]["10"], (m["depth"], base["depth"])
 
 
+def test_gyro_on_a_fisheye_recording_turns_the_imu_into_the_solved_frame(fisheye_files, tmp_path, capsys):
+    """The simulator's IMU is the rectified left camera's; the fisheye file's camchain says so as a real one
+    would, ``T_cam_imu`` = ``R^T`` (IMU -> raw camera). ``--gyro --rectify`` then holds the IMU's rate itself
+    (``R R^T``), ``--gyro`` on the raw events the rate in the raw camera's frame (``R^T``)."""
+    from cmax.gyro import GyroRotation
+    from cmax.mvsec import MvsecData
+    from cmax.result_file import read_result
+
+    paths = fisheye_files["mvsec"]
+    left = read_camchain(paths["camchain"]).left
+    R = np.asarray(left.rectification_matrix)
+    np.testing.assert_allclose(np.asarray(left.extras["T_cam_imu"])[:3, :3], R.T, atol=1e-12)
+    assert np.degrees(np.arccos((np.trace(R) - 1) / 2)) > 0.5  # a real rotation between the two frames
+    with MvsecData(paths["data"]) as d:
+        gyro = GyroRotation(*d.imu())
+    for extra, frame in ((("--rectify",), np.eye(3)), ((), R.T)):
+        pred = tmp_path / f"gyro{len(extra)}.h5"
+        rc, _, err = _cli(capsys, "solve", paths["data"], "--out", pred, "--method", "egomotion", "--calib",
+                          paths["calib_dir"], "--dt", 4, "--frame-step", 3, "--no-progress", "--gyro", *extra)
+        assert rc == 0, err
+        res = read_result(pred, load_flow=False)
+        ok = np.flatnonzero(np.array(res.status) == "ok")
+        assert ok.size
+        for k in ok:
+            np.testing.assert_allclose(res.extras["angular_velocity_rad_per_s"][k],
+                                       frame @ gyro(res.t0_s[k], res.t1_s[k]), rtol=1e-9, atol=1e-12)
+
+
 @pytest.mark.parametrize("camera", ["left", "right"])
 @pytest.mark.parametrize("method", ["rotation", "egomotion"])
 def test_rectify_hands_the_solved_camera_to_the_raw_grid(fisheye_files, camera, method):

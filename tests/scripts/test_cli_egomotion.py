@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -464,3 +465,65 @@ def test_neighbour_refiner_solves_each_window_on_its_own_span(tmp_path):
     # events 7..23 (16 centred on the window's middle, event 15), the span widened to hold them
     assert n == 16 and t0 == pytest.approx(t[7]) and t1 == pytest.approx(np.nextafter(t[22], np.inf))
     assert rho == 0.5 and ref == 0.1
+
+
+def test_gyro_holds_the_imus_rotation(sim, tmp_path, capsys):
+    """``--gyro``: each window's angular velocity is the file's gyroscope mean over it (the simulator's IMU is
+    ideal, in the camera frame: its calibration has no T_cam_imu, which a note says), ``--gyro-bias`` is
+    subtracted, and the setting is recorded; the rotation scored against the GT is then the IMU's."""
+    import h5py
+
+    from cmax.gyro import GyroRotation
+    from cmax.mvsec import MvsecData
+
+    with MvsecData(sim["data"]) as d:
+        imu, ts = d.imu()
+    gyro = GyroRotation(imu, ts)
+    bias = np.array([0.01, -0.02, 0.005])
+    for extra, offset in (((), np.zeros(3)), (("--gyro-bias", *bias), -bias)):
+        pred = tmp_path / f"gyro{len(extra)}.h5"
+        rc, _, err = cli(capsys, "solve", sim["data"], "--out", pred, "--method", "stereo-egomotion", "--calib",
+                         sim["calib_dir"], "--no-progress", "--frame-step", 6, "--gyro", *extra)
+        assert rc == 0, err
+        assert "cam0 has no T_cam_imu; the IMU is taken to be in the camera's frame" in err
+        res = read_result(pred, load_flow=False)
+        ok = np.array(res.status) == "ok"
+        assert ok.sum() >= len(res) - 1
+        for k in np.flatnonzero(ok):
+            np.testing.assert_allclose(res.extras["angular_velocity_rad_per_s"][k],
+                                       gyro(res.t0_s[k], res.t1_s[k]) + offset, rtol=1e-9, atol=1e-12)
+        src = res.attrs["rotation_source"]
+        assert src["rotation_source"] == "gyro" and src["imu_camera"] == "left"
+        np.testing.assert_allclose(src["gyro_bias_rad_per_s"], -offset)
+    rc, _, err = cli(capsys, "evaluate", "--data", sim["data"], "--gt", sim["gt"], "--pred", tmp_path / "gyro0.h5",
+                     "--dt", 1, "--out", tmp_path / "ev", "--no-progress", "--all-windows", "--figures", 0)
+    assert rc == 0, err
+    m = json.loads((tmp_path / "ev" / "metrics.json").read_text())
+    # measured 2.7e-4 rad (the vision solve's: 0.0040, test_rotation_solve_and_evaluate): the GT's 20 Hz poses,
+    # interpolated, are that far from the IMU's rotation (integrating the IMU exactly gives the same error)
+    assert m["rotation"]["arre_rad"] < 1e-3
+    # bad input, refused before any window: the flag's methods, the bias, an input without the IMU
+    out = tmp_path / "x.h5"
+    base = ["solve", sim["data"], "--out", out, "--calib", sim["calib_dir"], "--no-progress"]
+    for extra, message in ((("--method", "rotation", "--gyro"), "--gyro applies to --method egomotion"),
+                           (("--method", "egomotion", "--gyro-bias", 0, 0, 0), "--gyro-bias needs --gyro"),
+                           (("--method", "egomotion", "--gyro", "--gyro-bias", "nan", 0, 0),
+                            "--gyro-bias must be three finite rad/s values")):
+        rc, _, err = cli(capsys, *base, *extra)
+        assert rc == 2 and message in err, err
+    bare = tmp_path / "noimu_data.hdf5"
+    bare.write_bytes(Path(sim["data"]).read_bytes())
+    with h5py.File(bare, "a") as f:
+        del f["davis/left/imu"], f["davis/left/imu_ts"]
+    rc, _, err = cli(capsys, "solve", bare, "--out", out, "--calib", sim["calib_dir"], "--no-progress", "--method",
+                     "egomotion", "--gyro")
+    assert rc == 2 and f"--gyro: {bare} has no davis/left/imu and imu_ts" in err, err
+    with MvsecData(sim["data"]) as d:
+        ev = d.events(0, d.num_events)
+    npz = tmp_path / "ev.npz"
+    np.savez(npz, t=np.round((ev.t - ev.t[0]) * 1e6).astype(np.int64), x=ev.x.astype(np.uint16),
+             y=ev.y.astype(np.uint16), p=ev.p > 0, sensor_size=np.array(ev.sensor_size))
+    rc, _, err = cli(capsys, "solve", npz, "--out", out, "--calib", sim["calib_dir"], "--no-progress", "--method",
+                     "egomotion", "--gyro", "--window-ms", 30)
+    assert rc == 2 and "--gyro needs an MVSEC file with the camera's IMU" in err, err
+    assert not out.exists()

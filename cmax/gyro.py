@@ -1,0 +1,114 @@
+"""A window's rotation from a gyroscope: the angular velocity the egomotion solvers then hold fixed.
+
+Monocular and stereo egomotion estimate the angular velocity ``w`` and the linear velocity ``v`` of each
+window together; the two trade against each other (a sideways translation and a turn about the
+perpendicular axis move a narrow field of view alike), and the direction of ``v`` pays for it. Event
+cameras such as the DAVIS 346 carry an IMU (MVSEC's ``davis/left/imu``), whose gyroscope measures ``w``
+directly. With ``EgomotionSolver(..., rotation_source=GyroRotation(...))`` (``cmax solve --gyro``) every
+window's ``w`` is the gyroscope's mean over the window and only ``v`` and the depth are solved.
+
+:class:`GyroRotation` maps the gyro's samples into the frame the solver estimates in::
+
+    w_solver = R (gyro(t + time_shift_s) - bias)
+
+with ``R`` the IMU-to-camera rotation (Kalibr's ``T_cam_imu``, times the rectification's rotation for a
+solve on rectified events) and ``time_shift_s`` Kalibr's ``timeshift_cam_imu`` (``t_imu = t_cam + shift``).
+The window's value is the time average of the piecewise-linear gyro signal over ``[t0, t1]`` (the
+samples' trapezoids, interpolated at the ends): to first order in the window's rotation, the constant
+body rate of the solvers' constant-velocity model that turns the camera as the gyro's rates do. A window the samples
+do not cover has none (the solver flags it ``no_gyro``).
+
+Measured on the simulator (its IMU is ideal), ``benchmarks/README.md``, section "The rotation from the
+gyroscope".
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["GyroError", "GyroRotation", "NO_GYRO"]
+
+#: Status of a window the gyroscope's samples do not cover.
+NO_GYRO = "no_gyro"
+
+
+class GyroError(ValueError):
+    """IMU samples or settings that cannot give a rotation (the message names the argument)."""
+
+
+class GyroRotation:
+    """The mean angular velocity (rad/s, the solver's camera frame) over a window, from gyro samples.
+
+    Args:
+        gyro: (K, 3) angular velocities in rad/s (IMU frame), or (K, 6) ``[ax, ay, az, wx, wy, wz]`` rows
+            (MVSEC's ``imu``; the last three are used).
+        ts: (K,) sample times in seconds, strictly increasing, on the IMU's clock.
+        rotation: (3, 3) IMU-to-camera rotation ``R`` (default identity).
+        bias: (3,) gyro bias in rad/s, IMU frame, subtracted before ``R`` (default zero).
+        time_shift_s: ``t_imu = t_cam + time_shift_s`` (Kalibr's ``timeshift_cam_imu``; default 0).
+    """
+
+    def __init__(self, gyro, ts, rotation=None, bias=None, time_shift_s: float = 0.0) -> None:
+        g = np.asarray(gyro, dtype=np.float64)
+        if g.ndim != 2 or g.shape[1] not in (3, 6):
+            raise GyroError(f"gyro: expected (K, 3) rates or (K, 6) IMU rows, got shape {g.shape}")
+        g = g[:, -3:]
+        t = np.asarray(ts, dtype=np.float64)
+        if t.shape != (g.shape[0],):
+            raise GyroError(f"ts: expected ({g.shape[0]},) times, one per gyro sample, got shape {t.shape}")
+        if g.shape[0] < 2:
+            raise GyroError(f"gyro: needs at least two samples, got {g.shape[0]}")
+        finite = np.isfinite(t) & np.all(np.isfinite(g), axis=1)
+        if not finite.all():
+            raise GyroError(f"gyro / ts: {int(np.sum(~finite))} of {t.size} samples hold NaN/inf")
+        if not np.all(np.diff(t) > 0):
+            i = int(np.argmax(~(np.diff(t) > 0)))
+            raise GyroError(f"ts: times must increase strictly (ts[{i}] = {t[i]!r}, ts[{i + 1}] = {t[i + 1]!r})")
+        R = np.eye(3) if rotation is None else np.asarray(rotation, dtype=np.float64)
+        if R.shape != (3, 3) or not np.all(np.isfinite(R)) or not np.allclose(R.T @ R, np.eye(3), atol=1e-6) \
+                or not np.linalg.det(R) > 0:
+            got = R.tolist() if R.size == 9 else R.shape
+            raise GyroError(f"rotation: expected a (3, 3) rotation matrix, got {got}")
+        b = np.zeros(3) if bias is None else np.asarray(bias, dtype=np.float64)
+        if b.shape != (3,) or not np.all(np.isfinite(b)):
+            raise GyroError(f"bias: expected three finite rad/s values, got {bias!r}")
+        shift = float(time_shift_s)
+        if not np.isfinite(shift):
+            raise GyroError(f"time_shift_s must be finite, got {time_shift_s!r}")
+        self.rotation, self.bias, self.time_shift_s = R, b, shift
+        self.ts = t
+        # the running integral of the (bias-free, camera-frame) rate at each sample: the trapezoids
+        self._rate = (g - b) @ R.T
+        steps = 0.5 * (self._rate[1:] + self._rate[:-1]) * np.diff(t)[:, None]
+        self._integral = np.concatenate([np.zeros((1, 3)), np.cumsum(steps, axis=0)])
+
+    def _at(self, t: float) -> np.ndarray:
+        """The integral of the rate from the first sample to ``t`` (inside the samples' span)."""
+        i = int(np.clip(np.searchsorted(self.ts, t, side="right") - 1, 0, self.ts.size - 2))
+        dt = t - self.ts[i]
+        slope = (self._rate[i + 1] - self._rate[i]) / (self.ts[i + 1] - self.ts[i])
+        return self._integral[i] + self._rate[i] * dt + 0.5 * slope * dt * dt
+
+    def covers(self, t0_s: float, t1_s: float) -> bool:
+        """Whether the samples span ``[t0_s, t1_s]`` (camera clock)."""
+        a, b = float(t0_s) + self.time_shift_s, float(t1_s) + self.time_shift_s
+        return bool(self.ts[0] <= a and b <= self.ts[-1])
+
+    def __call__(self, t0_s: float, t1_s: float) -> np.ndarray | None:
+        """The mean rate (3,) rad/s over ``[t0_s, t1_s]`` (camera clock; ``t1_s > t0_s``), None where the
+        samples do not cover the window; at ``t1_s == t0_s`` the rate there."""
+        a, b = float(t0_s) + self.time_shift_s, float(t1_s) + self.time_shift_s
+        if not b >= a:
+            raise GyroError(f"window end {t1_s!r} is before its start {t0_s!r}")
+        if not self.covers(t0_s, t1_s):
+            return None
+        if b == a:
+            i = int(np.clip(np.searchsorted(self.ts, a, side="right") - 1, 0, self.ts.size - 2))
+            f = (a - self.ts[i]) / (self.ts[i + 1] - self.ts[i])
+            return (1.0 - f) * self._rate[i] + f * self._rate[i + 1]
+        return (self._at(b) - self._at(a)) / (b - a)
+
+    def settings(self) -> dict:
+        """What a result file records of it."""
+        return {"rotation_source": "gyro", "imu_to_camera_rotation": self.rotation.tolist(),
+                "gyro_bias_rad_per_s": self.bias.tolist(), "time_shift_s": self.time_shift_s}

@@ -1,0 +1,138 @@
+"""The window's rotation from a gyroscope (cmax.gyro) and the egomotion solvers holding it fixed."""
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from cmax.camera import PinholeCamera
+from cmax.egomotion import EgomotionConfig, EgomotionSolver
+from cmax.gyro import NO_GYRO, GyroError, GyroRotation
+from cmax.motion_models import rigid_flow_dense
+from cmax.stereo import StereoEgomotionSolver
+from tests.cmax.test_egomotion import CAM, SHAPE, _angle_deg, _field_window
+
+
+def test_mean_rate_of_constant_ramp_and_curved_signals():
+    ts = np.linspace(0.0, 1.0, 101)
+    const = GyroRotation(np.tile([0.1, -0.2, 0.3], (101, 1)), ts)
+    np.testing.assert_allclose(const(0.123, 0.456), [0.1, -0.2, 0.3], rtol=1e-12)
+    # a linear ramp: its mean over [a, b] is the rate at the middle, wherever the ends fall between samples
+    ramp = np.stack([ts, 2 * ts, -ts], axis=1)
+    g = GyroRotation(ramp, ts)
+    np.testing.assert_allclose(g(0.2345, 0.8765), 0.5 * (0.2345 + 0.8765) * np.array([1.0, 2.0, -1.0]), rtol=1e-12)
+    # a curved signal: the mean of the samples' piecewise-linear interpolant, against a dense quadrature of it
+    sparse = np.linspace(0.0, 1.0, 23)
+    sig = np.stack([np.sin(7 * sparse), np.cos(3 * sparse), sparse ** 2], axis=1)
+    g = GyroRotation(np.concatenate([np.zeros((23, 3)), sig], axis=1), sparse)  # (K, 6) rows: the last three
+    a, b = 0.137, 0.711
+    fine = np.linspace(a, b, 200001)
+    dense = np.stack([np.interp(fine, sparse, sig[:, i]) for i in range(3)], axis=1)
+    np.testing.assert_allclose(g(a, b), np.trapezoid(dense, fine, axis=0) / (b - a), rtol=1e-8, atol=1e-10)
+    # a window of zero length: the interpolated rate there
+    np.testing.assert_allclose(g(a, a), [np.interp(a, sparse, sig[:, i]) for i in range(3)], rtol=1e-12)
+
+
+def test_frame_bias_time_shift_and_coverage():
+    ts = np.linspace(10.0, 11.0, 51)
+    rate = np.array([0.3, -0.1, 0.05])
+    R = Rotation.from_rotvec([0.2, -0.4, 0.1]).as_matrix()
+    bias = np.array([0.01, 0.02, -0.03])
+    g = GyroRotation(np.tile(rate + bias, (51, 1)), ts, rotation=R, bias=bias)
+    np.testing.assert_allclose(g(10.2, 10.3), R @ rate, rtol=1e-12)
+    # t_imu = t_cam + shift: a camera window at [0.2, 0.3] reads the IMU at [10.2, 10.3]
+    ramp = GyroRotation(np.stack([ts, ts, ts], axis=1), ts, time_shift_s=10.0)
+    np.testing.assert_allclose(ramp(0.2, 0.3), [10.25] * 3, rtol=1e-12)
+    assert ramp.covers(0.0, 1.0) and not ramp.covers(-0.01, 0.5) and not ramp.covers(0.5, 1.01)
+    assert ramp(-0.01, 0.5) is None and ramp(0.5, 1.01) is None
+    s = g.settings()
+    assert s["rotation_source"] == "gyro" and s["gyro_bias_rad_per_s"] == pytest.approx(bias.tolist())
+    np.testing.assert_allclose(s["imu_to_camera_rotation"], R)
+
+
+def test_bad_samples_and_settings():
+    ts = np.linspace(0.0, 1.0, 5)
+    ok = np.zeros((5, 3))
+    with pytest.raises(GyroError, match=r"gyro: expected \(K, 3\) rates or \(K, 6\) IMU rows"):
+        GyroRotation(np.zeros((5, 4)), ts)
+    with pytest.raises(GyroError, match="one per gyro sample"):
+        GyroRotation(ok, ts[:4])
+    with pytest.raises(GyroError, match="at least two samples"):
+        GyroRotation(ok[:1], ts[:1])
+    bad = ok.copy()
+    bad[2, 1] = np.nan
+    with pytest.raises(GyroError, match="1 of 5 samples hold NaN/inf"):
+        GyroRotation(bad, ts)
+    with pytest.raises(GyroError, match=r"increase strictly \(ts\[1\]"):
+        GyroRotation(ok, [0.0, 0.5, 0.5, 0.7, 1.0])
+    with pytest.raises(GyroError, match="rotation: expected a"):
+        GyroRotation(ok, ts, rotation=2 * np.eye(3))
+    with pytest.raises(GyroError, match="rotation: expected a"):
+        GyroRotation(ok, ts, rotation=np.diag([1.0, 1.0, -1.0]))
+    with pytest.raises(GyroError, match="bias: expected three finite"):
+        GyroRotation(ok, ts, bias=[0.0, 1.0])
+    with pytest.raises(GyroError, match="time_shift_s must be finite"):
+        GyroRotation(ok, ts, time_shift_s=float("nan"))
+    with pytest.raises(GyroError, match="before its start"):
+        GyroRotation(ok, ts)(0.5, 0.4)
+
+
+def _box_scene():
+    """The camera moving forward and sideways past a near box before a far wall (test_egomotion's scene)."""
+    w_true = np.array([0.005, 0.01, -0.01])
+    v_true = np.array([0.6, 0.0, 0.8])
+    yy, xx = np.mgrid[0:SHAPE[0], 0:SHAPE[1]]
+    rho = np.where((abs(xx - 120) < 50) & (abs(yy - 90) < 40), 0.12, 0.03)
+    return w_true, v_true, rho, rigid_flow_dense(CAM, w_true, v_true, rho)
+
+
+def test_monocular_solve_holds_a_known_rotation():
+    """With the true rotation given, the direction the monocular solve finds is within a few degrees (measured
+    0.5-1.8 deg over dither seeds 0-4, 2026-12-15) where the joint solve stays 21-26 deg off (the rotation /
+    translation trade-off); the rotation is returned exactly as given."""
+    w_true, v_true, _, flow = _box_scene()
+    ev = _field_window(flow, seed=3)
+    free, known = [], []
+    for seed in (0, 1, 2):
+        config = EgomotionConfig(dither_seed=seed)
+        r = EgomotionSolver(CAM, config, rotation_source=lambda t0, t1: w_true).solve(ev, 0.0, 1.0)
+        assert r.status == "ok"
+        np.testing.assert_allclose(r.angular_velocity_rad_per_s, w_true, rtol=1e-12)
+        known.append(_angle_deg(r.linear_velocity, v_true))
+        free.append(_angle_deg(EgomotionSolver(CAM, config).solve(ev, 0.0, 1.0).linear_velocity, v_true))
+    assert max(known) < 4.0 and min(free) > 15.0
+    # the sweep start keeps the given rotation too
+    r = EgomotionSolver(CAM, EgomotionConfig(rigid_init="sweep"), rotation_source=lambda t0, t1: w_true).solve(
+        ev, 0.0, 1.0)
+    np.testing.assert_allclose(r.angular_velocity_rad_per_s, w_true, rtol=1e-12)
+
+
+def test_stereo_solve_holds_a_known_rotation():
+    w_true, v_true, rho, flow = _box_scene()
+    right_cam = PinholeCamera(CAM.fx, CAM.fy, CAM.cx, CAM.cy, SHAPE, baseline_m=1.0)
+    left = _field_window(flow, seed=4)
+    right = _field_window(flow, seed=4, shift_x=CAM.fx * 1.0 * rho)
+    wrong = w_true + np.array([0.0, 0.004, 0.0])  # a biased gyro: held all the same
+    for given, bound in ((w_true, 2.0), (wrong, None)):
+        r = StereoEgomotionSolver(CAM, right_cam, right, rotation_source=lambda t0, t1, g=given: g).solve(
+            left, 0.0, 1.0)
+        assert r.status == "ok" and r.extras["stereo_motion_refined"] == 1
+        np.testing.assert_allclose(r.angular_velocity_rad_per_s, given, rtol=1e-12)
+        if bound is not None:  # measured 0.2-0.8 deg over dither seeds 0-2, speed 0.990-0.995 m/s
+            assert _angle_deg(r.linear_velocity, v_true) < bound
+            assert np.linalg.norm(r.linear_velocity) == pytest.approx(1.0, rel=0.05)
+
+
+def test_windows_without_a_rotation_are_flagged_and_bad_sources_refused():
+    _, _, _, flow = _box_scene()
+    ev = _field_window(flow, seed=3, steps=10)
+    r = EgomotionSolver(CAM, rotation_source=lambda t0, t1: None).solve(ev, 0.0, 1.0)
+    assert r.status == NO_GYRO and np.all(np.isnan(r.angular_velocity_rad_per_s))
+    with pytest.raises(ValueError, match=r"rotation_source gave \[nan, 0.0, 0.0\] for the window"):
+        EgomotionSolver(CAM, rotation_source=lambda t0, t1: [np.nan, 0.0, 0.0]).solve(ev, 0.0, 1.0)
+    with pytest.raises(ValueError, match="expected three finite"):
+        EgomotionSolver(CAM, rotation_source=lambda t0, t1: [0.0, 0.0]).solve(ev, 0.0, 1.0)
+    with pytest.raises(TypeError, match="rotation_source must be callable"):
+        EgomotionSolver(CAM, rotation_source=np.zeros(3))
+    # a GyroRotation is such a source: the window it does not cover is flagged
+    g = GyroRotation(np.zeros((3, 3)), [2.0, 3.0, 4.0])
+    assert EgomotionSolver(CAM, rotation_source=g).solve(ev, 0.0, 1.0).status == NO_GYRO
