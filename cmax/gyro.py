@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["GyroError", "GyroRotation", "NO_GYRO"]
+__all__ = ["GyroError", "GyroRotation", "NO_GYRO", "estimate_bias"]
 
 #: Status of a window the gyroscope's samples do not cover.
 NO_GYRO = "no_gyro"
@@ -76,7 +76,7 @@ class GyroRotation:
         if not np.isfinite(shift):
             raise GyroError(f"time_shift_s must be finite, got {time_shift_s!r}")
         self.rotation, self.bias, self.time_shift_s = R, b, shift
-        self.ts = t
+        self.ts, self._gyro = t, g
         # the running integral of the (bias-free, camera-frame) rate at each sample: the trapezoids
         self._rate = (g - b) @ R.T
         steps = 0.5 * (self._rate[1:] + self._rate[:-1]) * np.diff(t)[:, None]
@@ -108,7 +108,33 @@ class GyroRotation:
             return (1.0 - f) * self._rate[i] + f * self._rate[i + 1]
         return (self._at(b) - self._at(a)) / (b - a)
 
+    def with_bias(self, bias) -> GyroRotation:
+        """The same samples, frame and clock with another ``bias`` (rad/s, IMU frame)."""
+        return GyroRotation(self._gyro, self.ts, self.rotation, bias, self.time_shift_s)
+
     def settings(self) -> dict:
         """What a result file records of it."""
         return {"rotation_source": "gyro", "imu_to_camera_rotation": self.rotation.tolist(),
                 "gyro_bias_rad_per_s": self.bias.tolist(), "time_shift_s": self.time_shift_s}
+
+
+def estimate_bias(gyro: GyroRotation, windows, vision_rates) -> np.ndarray:
+    """A gyro bias (3,) rad/s, IMU frame, from windows whose angular velocity vision estimated: the per-axis
+    median over the windows of the gyro's mean rate (with ``gyro``'s own bias taken off) less the vision
+    rate, in the camera frame, turned back into the IMU's. ``windows``: ``(t0_s, t1_s)`` pairs;
+    ``vision_rates``: (N, 3) rad/s in the camera frame. Windows the IMU does not cover, or without a finite
+    vision rate, are left out; GyroError if none is left. Add the result to ``gyro.bias`` for the bias of
+    the raw samples (the median of a vision solver's errors: unbiased where its per-window errors are,
+    ``benchmarks/README.md``)."""
+    rates = np.asarray(vision_rates, dtype=np.float64)
+    spans = list(windows)
+    if rates.shape != (len(spans), 3):
+        raise GyroError(f"vision_rates: expected ({len(spans)}, 3), one per window, got shape {rates.shape}")
+    diffs = []
+    for (t0, t1), w in zip(spans, rates, strict=True):
+        g = gyro(t0, t1) if np.all(np.isfinite(w)) and float(t1) > float(t0) else None
+        if g is not None:
+            diffs.append(g - w)
+    if not diffs:
+        raise GyroError("no window has both a gyro rate and a vision rate to estimate the bias from")
+    return gyro.rotation.T @ np.median(np.array(diffs), axis=0)

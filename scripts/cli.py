@@ -184,8 +184,10 @@ def _add_solve(p: argparse.ArgumentParser) -> None:
                         "by the calibration's T_cam_imu and, with --rectify, its rectification), held fixed: "
                         "only the linear velocity and the depth are solved (cmax.gyro); windows the IMU "
                         "does not cover are flagged no_gyro")
-    p.add_argument("--gyro-bias", type=float, nargs=3, default=None, metavar=("WX", "WY", "WZ"),
-                   help="with --gyro: the gyroscope's bias in rad/s (IMU frame), subtracted (default 0)")
+    p.add_argument("--gyro-bias", nargs="+", default=None, metavar="WX WY WZ | auto",
+                   help="with --gyro: the gyroscope's bias in rad/s (IMU frame), subtracted (default 0); auto: "
+                        f"estimated first, as the median difference between the gyro and the method's own "
+                        f"solve of the angular velocity on {GYRO_BIAS_WINDOWS} windows spread over the run")
     p.add_argument("--stereo-max-offset-ms", type=float, default=None, metavar="MS",
                    help="stereo-egomotion: refuse a file whose right camera's event rate clearly follows the "
                         "left's more than MS ms apart (a clock offset; cmax.stereo_sync; default "
@@ -194,6 +196,8 @@ def _add_solve(p: argparse.ArgumentParser) -> None:
 
 #: ``cmax solve --method`` choices.
 SOLVE_METHODS = ("patch", "rotation", "egomotion", "stereo-egomotion")
+#: Windows ``cmax solve --gyro --gyro-bias auto`` solves without the gyro to estimate its bias.
+GYRO_BIAS_WINDOWS = 32
 
 
 def _camchain_path(calib: str) -> Path:
@@ -375,10 +379,62 @@ def _gyro_rotation(args, source, calib, camera_name: str):
                            "rotation) in the calibration")
         R = np.asarray(calib.rectification_matrix, dtype=np.float64) @ R
     shift = calib.extras.get("timeshift_cam_imu", 0.0)
+    bias = None if args.gyro_bias == ["auto"] else args.gyro_bias  # auto: estimated once the solver is made
     try:
-        return GyroRotation(imu[0], imu[1], rotation=R, bias=args.gyro_bias, time_shift_s=float(shift))
+        return GyroRotation(imu[0], imu[1], rotation=R, bias=bias, time_shift_s=float(shift))
     except (GyroError, TypeError, ValueError) as exc:
         raise CliError(f"--gyro: {source.path}: {exc}") from exc
+
+
+def _mono_core(solver):
+    """The :class:`cmax.egomotion.EgomotionSolver` inside ``solver`` (through the flicker and rectification
+    wrappers' ``.solver``, and the stereo solver's ``.mono``), which holds the rotation source."""
+    from cmax.egomotion import EgomotionSolver
+
+    while not isinstance(solver, EgomotionSolver):
+        solver = solver.mono if hasattr(solver, "mono") else solver.solver
+    return solver
+
+
+def _estimate_gyro_bias(args, solver, source, windows, min_events: int) -> dict:
+    """``--gyro-bias auto``: :data:`GYRO_BIAS_WINDOWS` windows spread over the run solved without the gyro
+    (the method's own angular velocity), the gyro's bias estimated from them (:func:`cmax.gyro.estimate_bias`)
+    and set on the solver's gyro; returns what the result's ``rotation_source`` records of it."""
+    from tqdm import tqdm
+
+    from cmax.driver import Window, solve_window
+    from cmax.gyro import GyroError, estimate_bias
+
+    if args.method == "egomotion":
+        print("cmax: note: --gyro-bias auto with --method egomotion: the monocular solve's rotation is rough (on "
+              "the simulated drives the estimate was 0.03-0.08 rad/s off over 16 windows, against 0.003-0.015 with "
+              "stereo-egomotion; benchmarks/README.md): prefer stereo-egomotion or a known --gyro-bias",
+              file=sys.stderr)
+    core = _mono_core(solver)
+    gyro = core.rotation_source
+    picks = np.unique(np.linspace(0, len(windows) - 1, min(GYRO_BIAS_WINDOWS, len(windows))).round().astype(int))
+    spans, rates = [], []
+    core.rotation_source = None
+    try:
+        for i in tqdm(picks, desc="gyro bias: solving without the gyro", unit="window", leave=False,
+                      disable=args.no_progress):
+            w = windows[i] if isinstance(windows[i], Window) else Window(*windows[i])
+            rec = solve_window(solver, source, w, tuple(source.sensor_size), min_events, int(args.min_window_events))
+            if rec.status == "ok":
+                spans.append((w.t0_s, w.t1_s))
+                rates.append(rec.extras["angular_velocity_rad_per_s"])
+    finally:
+        core.rotation_source = gyro
+    try:
+        bias = estimate_bias(gyro, spans, np.array(rates).reshape(-1, 3))
+    except GyroError as exc:
+        raise CliError(f"--gyro-bias auto: {exc} (of the {picks.size} windows solved without the gyro, "
+                       f"{len(spans)} were ok)") from exc
+    core.rotation_source = gyro.with_bias(bias)
+    print(f"cmax: note: --gyro-bias auto: {np.array2string(bias, precision=5)} rad/s (IMU frame), from "
+          f"{len(spans)} of {picks.size} windows solved without the gyro", file=sys.stderr)
+    return {"gyro_bias_rad_per_s": bias.tolist(),
+            "gyro_bias_estimate": {"windows_used": len(spans), "windows_solved": int(picks.size)}}
 
 
 def _note_distortion(calib) -> None:
@@ -470,8 +526,15 @@ def _check_solve_args(args) -> None:
     if args.gyro_bias is not None:
         if not args.gyro:
             raise CliError("--gyro-bias needs --gyro")
-        if not all(math.isfinite(b) for b in args.gyro_bias):
-            raise CliError(f"--gyro-bias must be three finite rad/s values, got {args.gyro_bias}")
+        if args.gyro_bias != ["auto"]:
+            try:
+                values = [float(b) for b in args.gyro_bias]
+            except ValueError:
+                values = []
+            if len(values) != 3 or not all(math.isfinite(b) for b in values):
+                raise CliError(f"--gyro-bias must be three finite rad/s values or auto, got "
+                               f"{' '.join(args.gyro_bias)}")
+            args.gyro_bias = values
     if args.smooth_velocity is not None:
         if args.method not in ("egomotion", "stereo-egomotion"):
             raise CliError("--smooth-velocity applies to --method egomotion|stereo-egomotion (the methods with a "
@@ -636,8 +699,11 @@ def _run_solve(args) -> int:
         min_events = config.min_events
     else:
         solver, method_attrs = _egomotion_solver(args, source)
-        method_attrs["method"] = args.method.replace("-", "_")
+        # the table row's name: a gyro-aided solve is another method than the vision one
+        method_attrs["method"] = args.method.replace("-", "_") + ("_gyro" if args.gyro else "")
         min_events = method_attrs["solver"]["min_events"]
+        if args.gyro and args.gyro_bias == ["auto"]:
+            method_attrs["rotation_source"].update(_estimate_gyro_bias(args, solver, source, windows, min_events))
     if args.flicker_filter:
         method_attrs["flicker_filter"] = "detected" if args.flicker_hz is None else float(args.flicker_hz)
     attrs = {**method_attrs, "source_file": str(Path(args.events).resolve()), "min_events": min_events,

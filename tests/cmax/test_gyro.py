@@ -6,7 +6,7 @@ from scipy.spatial.transform import Rotation
 
 from cmax.camera import PinholeCamera
 from cmax.egomotion import EgomotionConfig, EgomotionSolver
-from cmax.gyro import NO_GYRO, GyroError, GyroRotation
+from cmax.gyro import NO_GYRO, GyroError, GyroRotation, estimate_bias
 from cmax.motion_models import rigid_flow_dense
 from cmax.stereo import StereoEgomotionSolver
 from tests.cmax.test_egomotion import CAM, SHAPE, _angle_deg, _field_window
@@ -136,3 +136,27 @@ def test_windows_without_a_rotation_are_flagged_and_bad_sources_refused():
     # a GyroRotation is such a source: the window it does not cover is flagged
     g = GyroRotation(np.zeros((3, 3)), [2.0, 3.0, 4.0])
     assert EgomotionSolver(CAM, rotation_source=g).solve(ev, 0.0, 1.0).status == NO_GYRO
+
+
+def test_bias_estimate_from_vision_rates():
+    """The median over windows of gyro - vision (camera frame), turned back into the IMU frame; windows the IMU
+    does not cover or without a vision rate are left out."""
+    rng = np.random.default_rng(3)
+    R = Rotation.from_rotvec([0.1, 0.3, -0.2]).as_matrix()
+    bias = np.array([0.02, -0.01, 0.015])
+    ts = np.linspace(0.0, 2.0, 2001)
+    true_imu = np.stack([np.sin(ts), np.cos(2 * ts), 0.3 * ts], axis=1)  # the IMU frame's true rate
+    gyro = GyroRotation(true_imu + bias, ts, rotation=R)
+    spans = [(a, a + 0.05) for a in np.linspace(0.0, 1.9, 40)]
+    truth = np.array([GyroRotation(true_imu, ts, rotation=R)(a, b) for a, b in spans])
+    vision = truth + rng.normal(0.0, 0.002, truth.shape)  # an unbiased vision estimate of each window's rate
+    vision[5] = np.nan
+    est = estimate_bias(gyro, spans + [(2.5, 2.6)], np.concatenate([vision, [[0.0, 0.0, 0.0]]]))
+    np.testing.assert_allclose(est, bias, atol=0.0015)
+    # the corrected gyro gives the true rates
+    np.testing.assert_allclose(gyro.with_bias(est)(0.3, 0.4), GyroRotation(true_imu, ts, rotation=R)(0.3, 0.4),
+                               atol=0.0015)
+    with pytest.raises(GyroError, match="no window has both"):
+        estimate_bias(gyro, [(2.5, 2.6)], [[0.0, 0.0, 0.0]])
+    with pytest.raises(GyroError, match=r"vision_rates: expected \(2, 3\)"):
+        estimate_bias(gyro, spans[:2], np.zeros((3, 3)))

@@ -494,7 +494,36 @@ def test_gyro_holds_the_imus_rotation(sim, tmp_path, capsys):
                                        gyro(res.t0_s[k], res.t1_s[k]) + offset, rtol=1e-9, atol=1e-12)
         src = res.attrs["rotation_source"]
         assert src["rotation_source"] == "gyro" and src["imu_camera"] == "left"
+        assert res.attrs["method"] == "stereo_egomotion_gyro"  # its own row in the tables
         np.testing.assert_allclose(src["gyro_bias_rad_per_s"], -offset)
+    # --gyro-bias auto, on a copy of the file whose gyro reads `true` rad/s too much: the windows solved without
+    # the gyro first, the median difference taken off, the estimate recorded and applied
+    true = np.array([0.2, -0.1, 0.15])
+    biased = tmp_path / "biased_data.hdf5"
+    biased.write_bytes(Path(sim["data"]).read_bytes())
+    with h5py.File(biased, "a") as f:
+        f["davis/left/imu"][:, 3:] = f["davis/left/imu"][:, 3:] + true
+    pred = tmp_path / "auto.h5"
+    rc, _, err = cli(capsys, "solve", biased, "--out", pred, "--method", "egomotion", "--calib", sim["calib_dir"],
+                     "--no-progress", "--gyro", "--gyro-bias", "auto")
+    assert rc == 0, err
+    res = read_result(pred, load_flow=False)
+    src = res.attrs["rotation_source"]
+    est = np.array(src["gyro_bias_rad_per_s"])
+    assert src["gyro_bias_estimate"] == {"windows_used": len(res), "windows_solved": len(res)}  # 9 < 32: all
+    assert "--gyro-bias auto:" in err and f"from {len(res)} of {len(res)} windows solved without the gyro" in err
+    assert "--gyro-bias auto with --method egomotion: the monocular solve's rotation is rough" in err
+    # this sequence's windows move ~1 px, so each vision rate is rough: measured |est - true| 0.13 of |true| 0.27
+    assert np.linalg.norm(est - true) < 0.6 * np.linalg.norm(true)
+    with MvsecData(biased) as d:
+        raw = GyroRotation(*d.imu())
+    for k in np.flatnonzero(np.array(res.status) == "ok"):
+        np.testing.assert_allclose(res.extras["angular_velocity_rad_per_s"][k], raw(res.t0_s[k], res.t1_s[k]) - est,
+                                   rtol=1e-9, atol=1e-12)
+    rc, _, err = cli(capsys, "solve", biased, "--out", tmp_path / "none.h5", "--method", "egomotion", "--calib",
+                     sim["calib_dir"], "--no-progress", "--gyro", "--gyro-bias", "auto", "--set",
+                     "min_events=100000000")
+    assert rc == 2 and "--gyro-bias auto: no window has both a gyro rate and a vision rate" in err, err
     rc, _, err = cli(capsys, "evaluate", "--data", sim["data"], "--gt", sim["gt"], "--pred", tmp_path / "gyro0.h5",
                      "--dt", 1, "--out", tmp_path / "ev", "--no-progress", "--all-windows", "--figures", 0)
     assert rc == 0, err
@@ -508,7 +537,11 @@ def test_gyro_holds_the_imus_rotation(sim, tmp_path, capsys):
     for extra, message in ((("--method", "rotation", "--gyro"), "--gyro applies to --method egomotion"),
                            (("--method", "egomotion", "--gyro-bias", 0, 0, 0), "--gyro-bias needs --gyro"),
                            (("--method", "egomotion", "--gyro", "--gyro-bias", "nan", 0, 0),
-                            "--gyro-bias must be three finite rad/s values")):
+                            "--gyro-bias must be three finite rad/s values or auto, got nan 0 0"),
+                           (("--method", "egomotion", "--gyro", "--gyro-bias", 0.1),
+                            "--gyro-bias must be three finite rad/s values or auto, got 0.1"),
+                           (("--method", "egomotion", "--gyro", "--gyro-bias", "automatic"),
+                            "--gyro-bias must be three finite rad/s values or auto")):
         rc, _, err = cli(capsys, *base, *extra)
         assert rc == 2 and message in err, err
     bare = tmp_path / "noimu_data.hdf5"
