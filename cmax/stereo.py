@@ -703,10 +703,17 @@ class StereoEgomotionSolver:
         the lowest of the refined minima wins); None where the start is already the lowest or the solve fails.
         ``right``: the right window's events, whose loss is added at the right camera's view of the depth
         when ``refine_right_weight`` > 0 (:meth:`_rigid_objective`); ``loss_after`` is the left window's.
-        ``depth_flow``, ``tau_ref``: where each event reads its depth (:meth:`_event_inverse_depth`)."""
+        ``depth_flow``, ``tau_ref``: where each event reads its depth (:meth:`_event_inverse_depth`). With a
+        ``rotation_source`` (:mod:`cmax.gyro`) ``w`` is its rate for the window, held fixed, whatever ``omega``
+        is (None where it has none)."""
         mono = self.mono
         win = mono._prepare(events, t0_s, t0_s + duration)
         if isinstance(win, str):
+            return None
+        # a known rotation (cmax.gyro) is the window's own, whatever start the caller gives: the static path
+        # refines from rest, and a start's rotation may have been clipped or smoothed
+        known = mono.known_rotation(t0_s, t0_s + duration) if mono.rotation_source is not None else None
+        if mono.rotation_source is not None and known is None:
             return None
         right_view = None
         if right is not None and self.refine_right_weight > 0:
@@ -721,11 +728,13 @@ class StereoEgomotionSolver:
         margin = float(self.config.canvas_margin_px)
         peak = np.maximum(np.percentile(np.abs(wu), 90, axis=0), np.percentile(np.abs(wv), 90, axis=0)) / level.scale
         bounds = [(-margin / p, margin / p) if p > 0 else (None, None) for p in peak]
-        start = np.concatenate([np.asarray(omega, np.float64), np.asarray(vel, np.float64)]) * duration
+        start = np.concatenate([np.asarray(omega if known is None else known, np.float64),
+                                np.asarray(vel, np.float64)]) * duration
         lo = np.array([b[0] if b[0] is not None else -np.inf for b in bounds])
-        start = np.clip(start, lo, -lo)
-        if self.mono.rotation_source is not None:  # a known rotation: w held at the start's, only v refined
+        if known is not None:  # a known rotation: w held at it (not clipped to the canvas bound), only v refined
+            lo[:3] = -np.inf
             bounds[:3] = [(float(a), float(a)) for a in start[:3]]
+        start = np.clip(start, lo, -lo)
         f0 = fun(start)[0]
         best = None
 

@@ -1,5 +1,7 @@
 """The window's rotation from a gyroscope (cmax.gyro) and the egomotion solvers holding it fixed."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -120,6 +122,36 @@ def test_stereo_solve_holds_a_known_rotation():
         if bound is not None:  # measured 0.2-0.8 deg over dither seeds 0-2, speed 0.990-0.995 m/s
             assert _angle_deg(r.linear_velocity, v_true) < bound
             assert np.linalg.norm(r.linear_velocity) == pytest.approx(1.0, rel=0.05)
+
+
+def test_stereo_static_path_holds_the_known_rotation():
+    """A window the monocular solve calls ``no_motion`` (it misses the motion of sparse windows) is refined from
+    rest on its matched depth; with a gyro the rotation held there is the gyro's, not the rest's zero (which
+    left such a window ``ok`` with no rotation at all)."""
+    w_true, _, rho, flow = _box_scene()
+    right_cam = PinholeCamera(CAM.fx, CAM.fy, CAM.cx, CAM.cy, SHAPE, baseline_m=1.0)
+    left = _field_window(flow, seed=4)
+    right = _field_window(flow, seed=4, shift_x=CAM.fx * 1.0 * rho)
+    solver = StereoEgomotionSolver(CAM, right_cam, right, rotation_source=lambda t0, t1: w_true)
+    solve = solver.mono.solve
+
+    def missed(events, t0_s, t1_s):  # the monocular answer of a window whose motion it missed
+        r = solve(events, t0_s, t1_s)
+        return replace(r, status="no_motion", angular_velocity_rad_per_s=np.zeros(3), linear_velocity=np.zeros(3),
+                       inverse_depth=np.zeros_like(r.inverse_depth), flow_px_per_s=np.zeros_like(r.flow_px_per_s),
+                       loss_after=r.loss_before)
+
+    solver.mono.solve = missed
+    r = solver.solve(left, 0.0, 1.0)
+    assert r.status == "ok" and r.extras["stereo_motion_refined"] == 1
+    np.testing.assert_allclose(r.angular_velocity_rad_per_s, w_true, rtol=1e-9)
+    # the refinement itself takes the gyro's rate whatever start it is given, and declines a window without one
+    off = r.linear_velocity * 0.7 + np.array([0.1, 0.0, 0.0])
+    out = solver._refine_motion(left, 0.0, 1.0, r.inverse_depth, np.array([0.03, -0.02, 0.01]), off)
+    assert out is not None
+    np.testing.assert_allclose(out[0], w_true, rtol=1e-9)
+    solver.mono.rotation_source = lambda t0, t1: None
+    assert solver._refine_motion(left, 0.0, 1.0, r.inverse_depth, w_true, r.linear_velocity) is None
 
 
 def test_windows_without_a_rotation_are_flagged_and_bad_sources_refused():

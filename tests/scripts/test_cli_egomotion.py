@@ -560,3 +560,34 @@ def test_gyro_holds_the_imus_rotation(sim, tmp_path, capsys):
                      "egomotion", "--gyro", "--window-ms", 30)
     assert rc == 2 and "--gyro needs an MVSEC file with the camera's IMU" in err, err
     assert not out.exists()
+
+
+def test_gyro_rotation_turns_the_imu_into_the_rectified_camera(sim):
+    """``_gyro_rotation`` with a camchain's ``T_cam_imu`` (IMU -> raw camera) and ``--rectify``: ``R_rect
+    T_cam_imu`` in that order (two rotations that do not commute, unlike the simulator's ``R_rect R_rect^T``),
+    the raw camera's ``T_cam_imu`` alone without ``--rectify``; Kalibr's ``timeshift_cam_imu`` as the clock's
+    shift and ``--gyro-bias`` as the IMU-frame bias."""
+    import argparse
+    import dataclasses
+
+    from scipy.spatial.transform import Rotation
+
+    from cmax.mvsec import MvsecData
+    from eval.calibration import find_camchain, read_camera
+    from scripts.cli import _gyro_rotation
+
+    r_rect = Rotation.from_rotvec([0.02, -0.05, 0.01]).as_matrix()
+    r_cam_imu = Rotation.from_rotvec([0.4, 1.2, -0.3]).as_matrix()
+    assert not np.allclose(r_rect @ r_cam_imu, r_cam_imu @ r_rect, atol=1e-3)
+    T = np.eye(4)
+    T[:3, :3] = r_cam_imu
+    calib = read_camera(find_camchain(sim["calib_dir"]), "cam0")
+    calib = dataclasses.replace(calib, rectification_matrix=r_rect,
+                                extras={**calib.extras, "T_cam_imu": T.tolist(), "timeshift_cam_imu": 0.004})
+    with MvsecData(sim["data"]) as source:
+        for rectify, expected in ((True, r_rect @ r_cam_imu), (False, r_cam_imu)):
+            args = argparse.Namespace(events=sim["data"], rectify=rectify, gyro_bias=[0.01, -0.02, 0.03])
+            gyro = _gyro_rotation(args, source, calib, "left")
+            np.testing.assert_allclose(gyro.rotation, expected, atol=1e-12)
+            assert gyro.time_shift_s == 0.004
+            np.testing.assert_allclose(gyro.bias, [0.01, -0.02, 0.03])
