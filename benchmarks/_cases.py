@@ -12,8 +12,6 @@ import re
 import time
 from pathlib import Path
 
-import numpy as np
-
 from eval.simulator import simulate
 from scripts.cli import main as cli
 
@@ -42,7 +40,7 @@ def add_variant_options(p: argparse.ArgumentParser) -> None:
 def variant(args) -> tuple[list, str]:
     """(the ``cmax solve`` arguments of :func:`add_variant_options`' options, the suffix of the result files'
     names: ``_mweN`` with ``--min-window-events N``, ``_svS`` with ``--smooth-velocity S``, ``_gyro`` with
-    ``--gyro`` (``_gyroB`` with a bias of norm B rad/s), then ``_TAG``); SystemExit naming a bad option."""
+    ``--gyro`` (``_gyro_BX_BY_BZ`` with a bias), then ``_TAG``); SystemExit naming a bad option."""
     if args.min_window_events < 0:
         raise SystemExit(f"--min-window-events must be >= 0, got {args.min_window_events}")
     if args.tag and not re.fullmatch(r"[A-Za-z0-9_.-]+", args.tag):
@@ -62,7 +60,7 @@ def variant(args) -> tuple[list, str]:
         solve_args.append("--gyro")
         if bias is not None:
             solve_args += ["--gyro-bias", *bias]
-    gyro_tag = ("" if not gyro else "_gyro" if bias is None else f"_gyro{float(np.linalg.norm(bias)):g}")
+    gyro_tag = "" if not gyro else "_gyro" + "".join(f"_{float(b):g}" for b in (bias or ()))
     suffix = ((f"_mwe{args.min_window_events}" if args.min_window_events else "")
               + (f"_sv{smooth:g}" if smooth is not None else "") + gyro_tag + (f"_{args.tag}" if args.tag else ""))
     return solve_args, suffix

@@ -366,7 +366,8 @@ def _gyro_rotation(args, source, calib, camera_name: str):
     T = calib.extras.get("T_cam_imu")
     if T is None:
         print(f"cmax: note: --gyro: the calibration's {key} has no T_cam_imu; the IMU is taken to be in the "
-              "camera's frame (as the simulator writes it)", file=sys.stderr)
+              "camera's frame (right for the simulator's files, which before 2026-12-15 had none; a real "
+              "camera's IMU needs the camchain-imucam's T_cam_imu)", file=sys.stderr)
         R = np.eye(3)
     else:
         try:
@@ -402,7 +403,7 @@ def _estimate_gyro_bias(args, solver, source, windows, min_events: int) -> dict:
     and set on the solver's gyro; returns what the result's ``rotation_source`` records of it."""
     from tqdm import tqdm
 
-    from cmax.driver import Window, solve_window
+    from cmax.driver import Window, solve_range, solve_span, solve_window
     from cmax.gyro import GyroError, estimate_bias
 
     if args.method == "egomotion":
@@ -421,7 +422,10 @@ def _estimate_gyro_bias(args, solver, source, windows, min_events: int) -> dict:
             w = windows[i] if isinstance(windows[i], Window) else Window(*windows[i])
             rec = solve_window(solver, source, w, tuple(source.sensor_size), min_events, int(args.min_window_events))
             if rec.status == "ok":
-                spans.append((w.t0_s, w.t1_s))
+                # the span the rate was solved over (longer than the window with --min-window-events)
+                e0, e1 = solve_range(w.e0, w.e1, source.num_events, int(args.min_window_events))
+                spans.append((w.t0_s, w.t1_s) if (e0, e1) == (w.e0, w.e1)
+                             else solve_span(w.t0_s, w.t1_s, source.events(e0, e1).t))
                 rates.append(rec.extras["angular_velocity_rad_per_s"])
     finally:
         core.rotation_source = gyro

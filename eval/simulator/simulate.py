@@ -499,7 +499,9 @@ def _calibration(rig: StereoRig, lenses: dict | None = None):
     common = dict(intrinsics=(cam.f, cam.f, cam.cx, cam.cy), distortion_model="equidistant",
                   distortion_coeffs=pinhole_as_equidistant(cam), resolution=(cam.width, cam.height),
                   rectification_matrix=np.eye(3))
-    left = CameraCalibration(projection_matrix=P_left, **common)
+    # the IMU is written in the left camera's frame (T_cam_imu the identity: a camchain without one leaves
+    # cmax solve --gyro to assume it, with a note)
+    left = CameraCalibration(projection_matrix=P_left, extras={"T_cam_imu": np.eye(4).tolist()}, **common)
     right = CameraCalibration(projection_matrix=P_right, T_cn_cnm1=T_rl, **common)
     return StereoCalibration(left, right)
 

@@ -508,6 +508,12 @@ def test_egomotion_hook(seq, tmp_path):
     np.testing.assert_allclose([r["gt_translation_m"] for r in recs], steps_m, rtol=1e-9)
     assert np.mean([r["arpe_deg"] for r in recs]) == pytest.approx(e2["arpe_deg"], rel=1e-12)
     assert np.median([r["arpe_deg"] for r in recs]) == pytest.approx(e2["arpe_median_deg"], rel=1e-12)
+    # at 1.5 times the rotation rate each window's error is half its GT rotation (the keys are not swapped)
+    recs15 = run(seq, make_pred(tmp_path / "p15.h5", seq["data"], 1, lambda k, t0, t1: V,
+                                extras={"angular_velocity_rad_per_s": 1.5 * w, "linear_velocity": v}),
+                 tmp_path / "out15")["windows"]
+    np.testing.assert_allclose([r["arre_rad"] for r in recs15], 0.5 * np.linalg.norm(OMEGA) * durations, rtol=1e-6)
+    np.testing.assert_allclose([r["gt_rotation_rad"] for r in recs15], np.linalg.norm(OMEGA) * durations, rtol=1e-6)
     res = load_results([tmp_path / "out2"])
     assert res.egomotion[0].results["seq"][1] == pytest.approx(e2["arre_rad"])
     # rotation only: no ARPE; its egomotion row has the ARRE and an empty ARPE cell

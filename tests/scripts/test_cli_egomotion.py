@@ -485,7 +485,7 @@ def test_gyro_holds_the_imus_rotation(sim, tmp_path, capsys):
         rc, _, err = cli(capsys, "solve", sim["data"], "--out", pred, "--method", "stereo-egomotion", "--calib",
                          sim["calib_dir"], "--no-progress", "--frame-step", 6, "--gyro", *extra)
         assert rc == 0, err
-        assert "cam0 has no T_cam_imu; the IMU is taken to be in the camera's frame" in err
+        assert "T_cam_imu" not in err  # the simulator's camchain has one (the identity)
         res = read_result(pred, load_flow=False)
         ok = np.array(res.status) == "ok"
         assert ok.sum() >= len(res) - 1
@@ -496,6 +496,21 @@ def test_gyro_holds_the_imus_rotation(sim, tmp_path, capsys):
         assert src["rotation_source"] == "gyro" and src["imu_camera"] == "left"
         assert res.attrs["method"] == "stereo_egomotion_gyro"  # its own row in the tables
         np.testing.assert_allclose(src["gyro_bias_rad_per_s"], -offset)
+    # a camchain without T_cam_imu (the simulator's before 2026-12-15): the identity, with a note
+    import dataclasses
+
+    from eval.calibration import find_camchain, read_camchain
+
+    stereo = read_camchain(find_camchain(sim["calib_dir"]))
+    bare_left = dataclasses.replace(stereo.left, extras={k: v for k, v in stereo.left.extras.items()
+                                                         if k != "T_cam_imu"})
+    old_calib = write_camchain(tmp_path / "old_calib" / "camchain-old.yaml",
+                               dataclasses.replace(stereo, left=bare_left))
+    rc, _, err = cli(capsys, "solve", sim["data"], "--out", tmp_path / "old.h5", "--method", "egomotion", "--calib",
+                     old_calib, "--no-progress", "--frame-step", 6, "--gyro")
+    assert rc == 0 and "cam0 has no T_cam_imu; the IMU is taken to be in the camera's frame" in err, err
+    np.testing.assert_array_equal(read_result(tmp_path / "old.h5", load_flow=False).attrs["rotation_source"][
+        "imu_to_camera_rotation"], np.eye(3))
     # --gyro-bias auto, on a copy of the file whose gyro reads `true` rad/s too much: the windows solved without
     # the gyro first, the median difference taken off, the estimate recorded and applied
     true = np.array([0.2, -0.1, 0.15])
@@ -520,6 +535,14 @@ def test_gyro_holds_the_imus_rotation(sim, tmp_path, capsys):
     for k in np.flatnonzero(np.array(res.status) == "ok"):
         np.testing.assert_allclose(res.extras["angular_velocity_rad_per_s"][k], raw(res.t0_s[k], res.t1_s[k]) - est,
                                    rtol=1e-9, atol=1e-12)
+    # with --min-window-events the rates are of longer spans, and the gyro is read over the same spans
+    rc, _, err = cli(capsys, "solve", biased, "--out", tmp_path / "mwe.h5", "--method", "egomotion", "--calib",
+                     sim["calib_dir"], "--no-progress", "--gyro", "--gyro-bias", "auto", "--min-window-events",
+                     3 * max(int(n) for n in res.num_events))
+    assert rc == 0, err
+    mwe_src = read_result(tmp_path / "mwe.h5", load_flow=False).attrs["rotation_source"]
+    est_mwe = np.array(mwe_src["gyro_bias_rad_per_s"])
+    assert np.linalg.norm(est_mwe - true) < 0.6 * np.linalg.norm(true) and not np.allclose(est_mwe, est)
     rc, _, err = cli(capsys, "solve", biased, "--out", tmp_path / "none.h5", "--method", "egomotion", "--calib",
                      sim["calib_dir"], "--no-progress", "--gyro", "--gyro-bias", "auto", "--set",
                      "min_events=100000000")
