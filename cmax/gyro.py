@@ -82,9 +82,13 @@ class GyroRotation:
         steps = 0.5 * (self._rate[1:] + self._rate[:-1]) * np.diff(t)[:, None]
         self._integral = np.concatenate([np.zeros((1, 3)), np.cumsum(steps, axis=0)])
 
+    def _segment(self, t: float) -> int:
+        """The sample interval ``[ts[i], ts[i + 1]]`` holding ``t`` (inside the samples' span)."""
+        return int(np.clip(np.searchsorted(self.ts, t, side="right") - 1, 0, self.ts.size - 2))
+
     def _at(self, t: float) -> np.ndarray:
         """The integral of the rate from the first sample to ``t`` (inside the samples' span)."""
-        i = int(np.clip(np.searchsorted(self.ts, t, side="right") - 1, 0, self.ts.size - 2))
+        i = self._segment(t)
         dt = t - self.ts[i]
         slope = (self._rate[i + 1] - self._rate[i]) / (self.ts[i + 1] - self.ts[i])
         return self._integral[i] + self._rate[i] * dt + 0.5 * slope * dt * dt
@@ -103,7 +107,7 @@ class GyroRotation:
         if not self.covers(t0_s, t1_s):
             return None
         if b == a:
-            i = int(np.clip(np.searchsorted(self.ts, a, side="right") - 1, 0, self.ts.size - 2))
+            i = self._segment(a)
             f = (a - self.ts[i]) / (self.ts[i + 1] - self.ts[i])
             return (1.0 - f) * self._rate[i] + f * self._rate[i + 1]
         return (self._at(b) - self._at(a)) / (b - a)

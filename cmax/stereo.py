@@ -712,7 +712,7 @@ class StereoEgomotionSolver:
             return None
         # a known rotation (cmax.gyro) is the window's own, whatever start the caller gives: the static path
         # refines from rest, and a start's rotation may have been clipped or smoothed
-        known = mono.known_rotation(t0_s, t0_s + duration) if mono.rotation_source is not None else None
+        known = mono.known_rotation(t0_s, t0_s + duration)  # None without a rotation source
         if mono.rotation_source is not None and known is None:
             return None
         right_view = None
