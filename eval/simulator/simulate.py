@@ -16,7 +16,8 @@ Timeline (relative time ``t`` in seconds, absolute = ``t_start_s + t``):
 * Frames (``image_raw``) at ``frame_rate_hz`` from t = 0: ``uint8(round(255 exp(L)))``.
 * IMU at ``imu_rate_hz`` (left camera frame), written to ``davis/left/imu``: ideal by default; with
   ``gyro_noise_density`` etc. it has Kalibr's noise model (:func:`imu_errors`), whose figures are written to
-  ``NAME_calib/imu-NAME.yaml`` in Kalibr's imu.yaml keys (with the constant gyro bias beside them).
+  ``NAME_calib/imu-NAME.yaml`` in Kalibr's imu.yaml keys (with the constant gyro bias beside them; not
+  written for an ideal IMU).
 * GT at ``gt_rate_hz`` from t = 0 (left camera): depth (NaN where no surface), pose ``T_world_cam``
   (odometry = pose: the simulator's odometry is exact), and ``flow_dist[i]`` = exact displacement of
   the point seen at each pixel at ``ts[i]`` projected with the pose at ``ts[i+1]`` (the last one uses
@@ -68,6 +69,7 @@ __all__ = [
     "SimResult",
     "build_scene",
     "imu_errors",
+    "imu_has_errors",
     "imu_yaml",
     "list_scenes",
     "pinhole_as_equidistant",
@@ -525,10 +527,22 @@ def imu_errors(n: int, rate_hz: float, config: SimConfig, rng: np.random.Generat
     return out
 
 
+def imu_has_errors(config: SimConfig) -> bool:
+    """Whether the simulated IMU has any noise, bias or bias walk (else it is ideal)."""
+    return bool(any(d > 0 for d in (config.accel_noise_density, config.accel_random_walk, config.gyro_noise_density,
+                                    config.gyro_random_walk)) or np.any(np.asarray(config.gyro_bias_rad_per_s) != 0))
+
+
 def imu_yaml(config: SimConfig, rostopic: str = "/davis/left/imu") -> str:
     """The simulated IMU's noise as Kalibr's imu.yaml (its four densities, topic and rate), with the constant
-    gyro bias the simulator added (``simulated_gyro_bias_rad_per_s``, not a Kalibr key)."""
-    lines = [f"accelerometer_noise_density: {float(config.accel_noise_density)!r}",
+    gyro bias the simulator added (``simulated_gyro_bias_rad_per_s``, not a Kalibr key). A density the
+    simulation left at zero gets a comment: Kalibr weighs its residuals by the densities and needs them
+    positive, so such a file describes the data, not a calibration to run."""
+    densities = (config.accel_noise_density, config.accel_random_walk, config.gyro_noise_density,
+                 config.gyro_random_walk)
+    lines = [] if all(d > 0 for d in densities) else [
+        "# zero densities: that error was not simulated (Kalibr needs them > 0; give your IMU's own values)"]
+    lines += [f"accelerometer_noise_density: {float(config.accel_noise_density)!r}",
              f"accelerometer_random_walk: {float(config.accel_random_walk)!r}",
              f"gyroscope_noise_density: {float(config.gyro_noise_density)!r}",
              f"gyroscope_random_walk: {float(config.gyro_random_walk)!r}",
@@ -651,10 +665,13 @@ def _write_result_files(result: SimResult, out: Path, name: str) -> dict:
                              odometry=result.pose, odometry_ts=result.gt_ts, depth_image_raw=result.depth_raw)
     calib_dir = out / f"{name}_calib"
     camchain = write_camchain(calib_dir / f"camchain-imucam-{name}.yaml", _calibration(result.rig, result.lenses))
-    if result.imu is not None:
+    imu_file = calib_dir / f"imu-{name}.yaml"
+    if result.imu is not None and imu_has_errors(result.config):
         from cmax.atomic import write_text_atomic
 
-        write_text_atomic(calib_dir / f"imu-{name}.yaml", imu_yaml(result.config))
+        write_text_atomic(imu_file, imu_yaml(result.config))
+    else:  # an ideal IMU has no noise to describe; an earlier noisy run's file would now be wrong
+        imu_file.unlink(missing_ok=True)
     if result.lenses is None:
         xx, yy = result.rig.camera.pixel_grid()
         maps = write_rectification_maps(calib_dir, name, xx, yy, xx, yy)

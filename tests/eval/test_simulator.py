@@ -465,6 +465,11 @@ def test_a_noisy_imu_leaves_the_rest_of_the_sequence_alone(tmp_path):
     assert yaml["gyroscope_random_walk"] == 1e-4 and yaml["accelerometer_random_walk"] == 0.0
     assert yaml["update_rate"] == base.imu_rate_hz and yaml["rostopic"] == "/davis/left/imu"
     assert yaml["simulated_gyro_bias_rad_per_s"] == [0.01, 0.0, -0.02]
+    text = (paths["calib_dir"] / "imu-n.yaml").read_text()
+    assert text.startswith("# zero densities")  # accelerometer_random_walk was not simulated
+    # an ideal IMU has no noise file, and a rerun with one into the same folder removes the noisy run's
+    paths = simulate("rotation", tmp_path, name="n", duration_s=0.1, seed=5, config=base)
+    assert not (paths["calib_dir"] / "imu-n.yaml").exists() and paths["camchain"].exists()
 
 
 def test_a_still_start_holds_the_camera_then_starts_it_smoothly():
