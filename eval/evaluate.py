@@ -28,7 +28,8 @@ Windows that cannot be scored are kept in the per-window list with a status inst
 * ``pred_nonfinite: <reason>``: NaN/inf predicted flow on evaluated pixels.
 
 Input that is wrong for the whole run raises :class:`EvaluationError` (a ``ValueError``) naming the
-problem: missing files or keys, data / GT / prediction of different resolution, data and GT of
+problem: missing files or keys, data / GT / prediction of different resolution, a prediction's
+``depth_m`` / ``inverse_depth`` / velocities of another per-window shape than (H, W) / (3,), data and GT of
 different sequences (non-overlapping times, or different names in ``X_data.hdf5`` / ``Y_gt.hdf5`` /
 the prediction's ``source_file``), prediction windows that are not the data's frame windows for the
 requested ``dt`` (the message names the offending window and the dt it does span).
@@ -343,6 +344,15 @@ class _Inputs:
             raise EvaluationError(f"resolution mismatch (H x W): {desc} ({self.data_path}, {self.gt_path}, "
                                   f"{self.pred_path}); the files are not of one sequence/camera")
         self.sensor_size = sizes["data"]
+        # the extra arrays the depth and egomotion scores read: a shape of its own is a wrong file, not a window
+        # to leave out (it raised deep in the scoring, or was counted as a non-finite depth on every frame)
+        for key, shape in (("depth_m", self.sensor_size), ("inverse_depth", self.sensor_size),
+                           ("angular_velocity_rad_per_s", (3,)), ("linear_velocity", (3,))):
+            arr = self.pred.extras.get(key)
+            if arr is not None and tuple(arr.shape[1:]) != tuple(shape):
+                want = ", ".join(str(int(s)) for s in (len(self.pred), *shape))
+                raise EvaluationError(f"{self.pred_path}: {key} has shape {tuple(arr.shape)}, expected ({want}) "
+                                      f"(K windows{', H, W' if len(shape) == 2 else ', 3'})")
 
         if check_names:
             problem = sequence_name_mismatch({"data": self.data_path, "GT": self.gt_path},

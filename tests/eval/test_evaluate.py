@@ -255,6 +255,23 @@ def test_missing_files_and_keys(seq, tmp_path):
         run(seq, pred, tmp_path / "o", protocol="nope")
 
 
+@pytest.mark.parametrize("key, shape", [("depth_m", (16, H, W + 1)), ("depth_m", (16,)),
+                                        ("inverse_depth", (16, H - 1, W)), ("angular_velocity_rad_per_s", (16, 2)),
+                                        ("linear_velocity", (16, 4))])
+def test_extra_arrays_of_another_shape_are_refused(seq, tmp_path, key, shape):
+    """A depth or velocity array of the wrong per-window shape names the file, the key and both shapes (it
+    raised a bare ValueError deep in the scoring, or left every frame out as a non-finite depth)."""
+    extras = {key: np.full(shape, 0.5)}
+    if key == "linear_velocity":
+        extras["angular_velocity_rad_per_s"] = np.zeros((16, 3))
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V, extras=extras)
+    want = "16, 3" if key.endswith("velocity") or key.startswith("angular") else f"16, {H}, {W}"
+    with pytest.raises(EvaluationError, match=rf"p\.h5: {key} has shape \({', '.join(map(str, shape))},?\), "
+                                              rf"expected \({want}\)"):
+        run(seq, pred, tmp_path / "out", figures=1)
+    assert not (tmp_path / "out" / "metrics.json").exists()
+
+
 # ------------------------------------------------------------------------------------- flagged windows
 
 def test_flagged_windows(tmp_path):
