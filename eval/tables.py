@@ -14,7 +14,7 @@ fields it uses (written by the evaluation runner)::
      "sequence_metrics": {"aee": float, "outlier_pct": float, ...},
      "egomotion": {"arpe_deg": float, "arre_rad": float, "arre_norm": "angle" | "frobenius"},  # optional
      "rotation": {"arre_rad": float, ...},                 # instead (a rotation-only result): ARPE "-"
-     "depth": {"10": float, "20": float, "30": float}}      # optional, metres
+     "depth": {"10": float, "20": float, "30": float}}      # optional, metres (null: no frame scored, "-")
 
 ``method`` defaults to the folder name holding the file; ``sequence_metrics`` may be absent in an
 egomotion- or depth-only file.
@@ -397,7 +397,9 @@ def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Resu
                     raise TableError(f"{path}: depth of {method} / {seq} already given by {seen[key]}{_RENAME}")
                 seen[key] = path
                 row_d = depth.setdefault(method, DepthRow(method))
-                row_d.results[seq] = {int(float(c)): float(v) for c, v in data["depth"].items()}
+                # (null: no frame scored at that threshold, as cmax evaluate writes a NaN; shown as "-")
+                row_d.results[seq] = {int(float(c)): float("nan") if v is None else float(v)
+                                      for c, v in data["depth"].items()}
                 skipped = (data.get("depth_details") or {}).get("skipped") or {}
                 row_d.skipped[seq] = {int(k[len("nonfinite_prediction_"):-1]): int(n) for k, n in skipped.items()
                                       if k.startswith("nonfinite_prediction_") and k.endswith("m")}

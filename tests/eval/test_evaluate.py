@@ -25,7 +25,7 @@ from eval.evaluate import (
 from eval.metrics import arpe_deg, pose_at, relative_pose
 from eval.mvsec_gt import MvsecGT, write_mvsec_gt
 from eval.protocols import EvaluatedSection, FlowProtocol, get_protocol
-from eval.tables import egomotion_table, load_results
+from eval.tables import depth_table, egomotion_table, load_results
 
 H, W = 30, 40
 V = np.array([60.0, -30.0])  # GT flow, px/s
@@ -588,6 +588,19 @@ def test_depth_hook(seq, tmp_path):
     for rel in depth_figs:
         assert (tmp_path / "out3" / rel).read_bytes()[:8] == PNG
 
+
+def test_a_depth_threshold_without_scored_pixels_tabulates_as_a_dash(tmp_path):
+    """GT depth beyond every threshold: the depth entry holds nulls (NaN), which cmax tables shows as "-"
+    (it refused the metrics.json cmax evaluate had written, as a bad field)."""
+    seq = make_sequence(tmp_path, depth_m=50.0)
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V,
+                     extras={"depth_m": np.full((16, H, W), 5.5, np.float32)})
+    m = run(seq, pred, tmp_path / "out")
+    assert m["depth"] == {"10": None, "20": None, "30": None}
+    res = load_results([tmp_path / "out"])
+    assert all(np.isnan(v) for v in res.depth[0].results["seq"].values())
+    text = depth_table(res.depth, sequences=["seq"])
+    assert "| toy | - | - | - |" in text
 
 def test_relative_inverse_depth_is_scored_median_scaled_apart(seq, tmp_path):
     """The monocular solver's inverse depth (``inverse_depth_unit`` relative) has no metric scale: it is
