@@ -345,7 +345,7 @@ def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Resu
     for path in files:
         try:
             data = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError) as exc:
+        except (OSError, ValueError) as exc:  # (ValueError: not JSON, or not UTF-8 text at all)
             raise TableError(f"{path}: cannot read ({exc})") from exc
         if not isinstance(data, dict):
             raise TableError(f"{path}: top level must be an object")

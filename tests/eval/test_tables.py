@@ -143,6 +143,9 @@ def test_load_results_errors(tmp_path):
     (tmp_path / "g" / "metrics.json").write_text("{not json")
     with pytest.raises(TableError, match="cannot read"):
         load_results([tmp_path / "g"])
+    (tmp_path / "g" / "metrics.json").write_bytes(b"\xff\xfe\x00{")  # not text at all (a binary file so named)
+    with pytest.raises(TableError, match=r"g/metrics.json: cannot read \(.*utf-8"):
+        load_results([tmp_path / "g"])
     with pytest.raises(TableError, match="not a folder"):
         load_results([tmp_path / "missing"])
 
