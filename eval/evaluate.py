@@ -90,7 +90,9 @@ Optional depth and egomotion (used when the result file has these extra per-wind
   alignment (the prediction times the median GT / prediction ratio over the scored pixels), as
   ``depth_scale_aligned``, never as metric ``depth`` (the tables show only the latter). Either is capped at
   the largest threshold, :data:`DEPTH_CAP_M` (an infinite prediction is scored there too);
-  ``depth_details`` gives ``cap_m`` and ``n_capped_pixels``.
+  ``depth_details`` gives ``cap_m`` and ``n_capped_pixels``. A finite negative ``depth_m`` is scored as 0 m, the
+  near end of the range (a warning, and ``depth_details["n_negative_pixels_scored_at_0m"]``; before
+  2026-12-15 as given, so that one pixel at -1e6 m decided its frame's error).
 * ``angular_velocity_rad_per_s`` (K, 3) and optionally ``linear_velocity`` (K, 3) (any unit; only
   the direction is scored): the camera's velocities in its own moving frame, constant over the
   window, so the predicted relative pose is their SE(3) exponential over the window,
@@ -594,7 +596,8 @@ def _depth_frame(inp: _Inputs, k: int, key: str, dts: np.ndarray, half: float, r
     prediction times the median ratio GT / prediction over the event pixels with GT depth under the
     largest threshold (all NaN where no such pixel has a finite positive prediction). Either is then
     capped at :data:`DEPTH_CAP_M` (a zero inverse depth, infinitely far, is scored at the cap as well; NaN
-    stays NaN)."""
+    stays NaN), and a finite negative ``depth_m`` is scored as 0 m, the near end of the range (as Zhou et al.
+    clip theirs to it), not as given, which made one such pixel's error as large as its value)."""
     t0, t1, _, e0, e1 = inp.window(k)
     j = int(np.argmin(np.abs(dts - t0)))
     if abs(dts[j] - t0) > half or e1 <= e0:
@@ -611,7 +614,10 @@ def _depth_frame(inp: _Inputs, k: int, key: str, dts: np.ndarray, half: float, r
             use = (mask & np.isfinite(gt) & (gt > 0) & (gt < max(_DEPTH_THRESHOLDS)) & np.isfinite(pred)
                    & (pred > 0))
         pred = pred * float(np.median(gt[use] / pred[use])) if use.any() else np.full_like(pred, np.nan)
-    return np.minimum(pred, DEPTH_CAP_M), gt, mask  # (np.minimum keeps NaN)
+    pred = np.minimum(pred, DEPTH_CAP_M)  # (np.minimum keeps NaN)
+    with np.errstate(invalid="ignore"):
+        pred = np.where(np.isfinite(pred) & (pred < 0), 0.0, pred)  # (-inf stays: left out, as NaN)
+    return pred, gt, mask
 
 
 def _depth_times(inp: _Inputs):
@@ -659,7 +665,7 @@ def _evaluate_depth(inp: _Inputs, ks: list[int], key: str, align: bool = False,
         return None
     regions = regions or {}
     per_frame, skipped = [], {}
-    n_capped = 0
+    n_capped = n_negative = 0
     per_region = {name: [] for name in regions}
     for k in ks:
         frame = _depth_frame(inp, k, key, *times, align)
@@ -668,12 +674,20 @@ def _evaluate_depth(inp: _Inputs, ks: list[int], key: str, align: bool = False,
             continue
         per_frame.append(_frame_scores(frame, skipped))
         with np.errstate(invalid="ignore"):  # scored pixels (at the largest threshold) whose depth reached the cap
-            n_capped += int(np.sum(frame[2] & (frame[1] > 0) & (frame[1] < DEPTH_CAP_M) & (frame[0] >= DEPTH_CAP_M)))
+            scored = frame[2] & (frame[1] > 0) & (frame[1] < DEPTH_CAP_M)
+            n_capped += int(np.sum(scored & (frame[0] >= DEPTH_CAP_M)))
+            if key == "depth_m":  # (scored as 0 m by _depth_frame)
+                given = np.asarray(inp.pred.extras[key][k], dtype=np.float64)
+                n_negative += int(np.sum(scored & np.isfinite(given) & (given < 0)))
         for name, region in regions.items():
             per_region[name].append(_frame_scores((frame[0], frame[1], frame[2] & region)))
     gt_key = "depth_image_raw" if times[2] else "depth_image_rect"
     scale = {"scale": "per-window median of GT / prediction (a relative depth)"} if align else {}
     scale.update(cap_m=DEPTH_CAP_M, n_capped_pixels=n_capped)
+    if n_negative:
+        scale["n_negative_pixels_scored_at_0m"] = n_negative
+        warnings.warn(f"{inp.pred_path}: depth_m is negative at {n_negative} scored pixels; they are scored as 0 m "
+                      "(depth_details.n_negative_pixels_scored_at_0m)", stacklevel=3)
     by_region = {name: ({str(int(c)): v["error_m"] for c, v in aggregate_depth_errors(rows).items()}
                         if any(rows) else None) for name, rows in per_region.items()}
     if not any(per_frame):

@@ -871,7 +871,9 @@ def _run_evaluate(args) -> int:
                  else "")
               + (f"; median {_fmt(e['arre_median_rad'], 5)} rad" if "arre_median_rad" in e else ""))
     if "depth" in m:
-        print("  depth error: " + ", ".join(f"{c} m: {_fmt(v, 3)} m" for c, v in m["depth"].items()))
+        print("  depth error: " + ", ".join(f"{c} m: {_fmt(v, 3)} m" for c, v in m["depth"].items())
+              + (f" ({d['n_negative_pixels_scored_at_0m']} scored pixels of negative depth scored as 0 m)"
+                 if (d := m.get("depth_details", {})).get("n_negative_pixels_scored_at_0m") else ""))
     if "depth_scale_aligned" in m:
         print("  depth error, median-scaled (a relative depth): "
               + ", ".join(f"{c} m: {_fmt(v, 3)} m" for c, v in m["depth_scale_aligned"].items())

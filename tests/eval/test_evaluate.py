@@ -796,6 +796,26 @@ def test_a_nonfinite_depth_leaves_only_its_thresholds(tmp_path):
     assert 0.5 < far[np.inf]["depth"]["30"] < m["depth"]["30"]
 
 
+def test_a_negative_depth_is_scored_at_zero_not_as_given(seq, tmp_path):
+    """A finite negative depth_m is scored as 0 m, the near end of the range (the GT depth off), with a warning
+    and its count: as given, one pixel at -1e6 m decided the frame's error (and the sequence's)."""
+    scores = {}
+    for value in (-1e6, -5.5, 0.0):
+        depth = np.full((16, H, W), 5.5, np.float32)
+        depth[0] = value  # window 0: every pixel
+        pred = make_pred(tmp_path / f"p{value}.h5", seq["data"], 1, lambda k, t0, t1: V, extras={"depth_m": depth})
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            scores[value] = run(seq, pred, tmp_path / f"out{value}")
+        negative = [str(w.message) for w in caught if "depth_m is negative" in str(w.message)]
+        assert len(negative) == (value < 0)
+    for m in scores.values():  # window 0 is 5 m off (the 5 m GT), the other 15 0.5 m
+        assert m["depth"]["10"] == pytest.approx((15 * 0.5 + 5.0) / 16)
+        assert m["depth_details"]["skipped"] == {}
+    n = scores[-1e6]["depth_details"]["n_negative_pixels_scored_at_0m"]
+    assert n == scores[-5.5]["depth_details"]["n_negative_pixels_scored_at_0m"] > 0
+    assert "n_negative_pixels_scored_at_0m" not in scores[0.0]["depth_details"]
+
 def test_a_nan_inverse_depth_is_no_estimate_not_infinitely_far(tmp_path):
     """A NaN metric inverse depth leaves its frame out of the thresholds it is scored at (as a NaN depth_m does);
     only a non-positive one is infinitely far, scored at the cap."""
