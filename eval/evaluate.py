@@ -32,7 +32,8 @@ problem: missing files or keys, data / GT / prediction of different resolution, 
 ``depth_m`` / ``inverse_depth`` / velocities of another per-window shape than (H, W) / (3,), data and GT of
 different sequences (non-overlapping times, or different names in ``X_data.hdf5`` / ``Y_gt.hdf5`` /
 the prediction's ``source_file``), prediction windows that are not the data's frame windows for the
-requested ``dt`` (the message names the offending window and the dt it does span).
+requested ``dt`` (the message names the offending window and the dt it does span), or one frame window given
+twice.
 
 Output, in ``out_dir`` (written atomically; nothing half-written):
 
@@ -395,6 +396,14 @@ class _Inputs:
                 f"{self.pred_path}: {len(problems)} of {len(self.pred)} windows do not match the grayscale "
                 f"frame windows of {self.data_path} for dt = {dt} (median {med:.2f} ms): {problems[0]}"
                 + (f"; {problems[1]}" if len(problems) > 1 else "") + hint)
+        uniq, counts = np.unique(frames, return_counts=True)
+        if np.any(counts > 1):  # (every window is a frame window here) each would count in the means as often
+            i = int(uniq[counts > 1][0])
+            ks = np.flatnonzero(frames == i).tolist()
+            raise EvaluationError(
+                f"{self.pred_path}: windows {ks} are all frame {i} -> {i + dt} ({int(np.sum(counts - 1))} windows "
+                "repeat an earlier one): a window given twice would count twice in the sequence's means; pass a "
+                "result with each window once")
         self.frames = frames
         self.frame_ranges = {}  # frame index -> (e0, e1), the events t0 <= t < t1 per the data file
         windows = self.data.frame_windows(dt) if len(self.pred) else []

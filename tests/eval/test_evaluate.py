@@ -205,6 +205,20 @@ def test_dt_mismatch_is_reported(seq, tmp_path):
         run(seq, attr, tmp_path / "out")
 
 
+def test_a_window_given_twice_is_refused(seq, tmp_path):
+    """A result holding one frame window twice (two files' windows concatenated, say) is refused: each copy counted
+    in the means, 18 of 18 windows scored where the data has 16."""
+    with MvsecData(seq["data"]) as d:
+        windows = d.frame_windows(1)
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V,
+                     windows=[windows[0], windows[0], *windows[1:4], windows[3]])
+    with pytest.raises(EvaluationError, match=r"p\.h5: windows \[0, 1\] are all frame 0 -> 1 \(2 windows repeat"):
+        run(seq, pred, tmp_path / "out")
+    assert not (tmp_path / "out").exists()
+    # dt = 4 windows overlap (frames 0 -> 4, 1 -> 5, ...), which is no repeat
+    assert run(seq, make_pred(tmp_path / "p4.h5", seq["data"], 4, lambda k, t0, t1: V), tmp_path / "o4",
+               dt=4)["sequence_metrics"]["n_windows_total"] == 13
+
 def test_match_frame_windows_hand_case():
     ts = np.array([0.0, 1.0, 2.0, 3.0, 4.0])
     frames, problems = match_frame_windows(ts, [0.0, 1.0, 2.5], [1.0, 3.0, 3.0], 1)
