@@ -103,11 +103,18 @@ def load_training_statistics(path) -> TrainingStatistics:
     for key in ("mean_depth_m", "mean_velocity_m_per_s", "n_depth_pixels", "n_pose_pairs"):
         if not isinstance(doc, dict) or key not in doc:
             raise MvsecGTError(f"{path}: {key}: missing key (training statistics)")
-    vel = np.asarray(doc["mean_velocity_m_per_s"], np.float64)
-    depth = float(doc["mean_depth_m"])
+    values = {}
+    for key, convert in (("mean_depth_m", float), ("mean_velocity_m_per_s", lambda v: np.asarray(v, np.float64)),
+                         ("n_depth_pixels", int), ("n_pose_pairs", int)):
+        try:
+            values[key] = convert(doc[key])
+        except (TypeError, ValueError) as exc:  # (a string, null, a list of strings ...)
+            what = "3 numbers" if key == "mean_velocity_m_per_s" else "a number"
+            raise MvsecGTError(f"{path}: {key}: {doc[key]!r} is not {what} (training statistics)") from exc
+    vel, depth = values["mean_velocity_m_per_s"], values["mean_depth_m"]
     if vel.shape != (3,) or not np.all(np.isfinite(vel)) or not (np.isfinite(depth) and depth > 0):
         raise MvsecGTError(f"{path}: mean_depth_m must be > 0 and mean_velocity_m_per_s 3 finite numbers")
-    return TrainingStatistics(depth, vel, int(doc["n_depth_pixels"]), int(doc["n_pose_pairs"]))
+    return TrainingStatistics(depth, vel, values["n_depth_pixels"], values["n_pose_pairs"])
 
 
 def egodepth_baseline(like: SolveResult, stats: TrainingStatistics, camera: PinholeCamera) -> SolveResult:

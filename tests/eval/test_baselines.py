@@ -117,6 +117,15 @@ def test_cli(tmp_path, capsys, monkeypatch):
     assert main(["baseline", "--like", str(like), "--train-stats", str(stats_path), "--calib", str(calib), "--out",
                  str(tmp_path / "b5.h5")]) == 2
     assert "mean_velocity_m_per_s: missing key" in capsys.readouterr().err
+    # a value of the wrong kind is named (it was a ValueError / TypeError traceback)
+    good = {"mean_depth_m": 5.0, "mean_velocity_m_per_s": [0.1, 0.0, 1.0], "n_depth_pixels": 9, "n_pose_pairs": 3}
+    for key, bad in (("mean_depth_m", "x"), ("mean_depth_m", None), ("mean_velocity_m_per_s", ["a", 1, 2]),
+                     ("n_depth_pixels", "many")):
+        stats_path.write_text(json.dumps({**good, key: bad}))
+        assert main(["baseline", "--like", str(like), "--train-stats", str(stats_path), "--calib", str(calib),
+                     "--out", str(tmp_path / "b5.h5")]) == 2
+        assert f"stats.json: {key}: {bad!r} is not " in capsys.readouterr().err
+    assert not (tmp_path / "b5.h5").exists()
     assert main(["baseline", "--like", str(like), "--train-stats", str(stats_path), "--calib", str(calib), "--out",
                  str(tmp_path / "b6.h5"), "--save-stats", str(tmp_path / "s2.json")]) == 2
     assert "--save-stats needs --train-gt" in capsys.readouterr().err
