@@ -1323,6 +1323,13 @@ def _run_baseline(args) -> int:
 
     if Path(args.out).resolve() == Path(args.like).resolve():
         raise CliError("--out must not be the --like file")
+    # an input or the result written over by another output (the result by the statistics, after it was written)
+    inputs = {"--like": [args.like], "--train-gt": args.train_gt or [], "--train-stats": [args.train_stats] if
+              args.train_stats else [], "--out": [args.out]}
+    for option, path in (("--out", args.out), ("--save-stats", args.save_stats)):
+        for other, paths in inputs.items():
+            if path is not None and other != option and any(Path(path).resolve() == Path(p).resolve() for p in paths):
+                raise CliError(f"{option} {path} is also the {other} file; name another file")
     _out_file(args.out, example="baseline.h5")
     _out_file(args.save_stats, "--save-stats", "stats.json")
     if args.save_stats is not None and args.train_gt is None:

@@ -10,7 +10,7 @@ from cmax.camera import PinholeCamera
 from cmax.motion_models import rigid_flow_dense
 from cmax.result_file import SolveResult, read_result, write_result
 from eval.baselines import egodepth_baseline, training_statistics
-from eval.mvsec_gt import MvsecGTError, write_mvsec_gt
+from eval.mvsec_gt import MvsecGT, MvsecGTError, write_mvsec_gt
 from scripts.cli import main
 
 H, W = 12, 16
@@ -102,6 +102,16 @@ def test_cli(tmp_path, capsys, monkeypatch):
     rc = main(["baseline", "--like", str(like), "--train-gt", str(tmp_path / "none_gt.hdf5"), "--calib", str(calib),
                "--out", str(tmp_path / "b2.h5")])
     assert rc == 2 and "none_gt.hdf5" in capsys.readouterr().err
+    # an output that is another argument's file is refused before anything is written (the statistics were written
+    # over the result just written, which the command then announced)
+    for extra in (["--save-stats", str(tmp_path / "same.h5")], ["--overwrite"]):
+        out_arg = str(tmp_path / "same.h5") if extra[0] == "--save-stats" else str(gt)
+        rc = main(["baseline", "--like", str(like), "--train-gt", str(gt), "--calib", str(calib), "--out", out_arg,
+                   *extra])
+        assert rc == 2 and "is also the" in capsys.readouterr().err
+    assert not (tmp_path / "same.h5").exists()
+    with MvsecGT(gt) as kept:  # (--out GT --overwrite wrote the baseline over the training GT)
+        assert kept.has("pose")
     # the statistics saved once and reused without the GT files give the same baseline
     stats_path = tmp_path / "stats.json"
     assert main(["baseline", "--like", str(like), "--train-gt", str(gt), "--calib", str(calib), "--out",
