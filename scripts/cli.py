@@ -907,6 +907,13 @@ def _add_tables(p: argparse.ArgumentParser) -> None:
 
 def _run_tables(args) -> int:
     _out_file(args.out, example="tables.md")
+    if args.out is not None:  # the table is made again from the folders, an evaluation's metrics.json is not
+        target = Path(args.out).resolve()
+        for d in map(Path, args.dirs):
+            read = [d] if d.is_file() else sorted(d.rglob("metrics.json")) if d.is_dir() else []
+            if any(p.resolve() == target for p in read):
+                raise CliError(f"--out {args.out} is one of the metrics.json files the tables are made from; "
+                               "name another file")
     res = load_results(args.dirs, allow_mixed_protocols=args.allow_mixed_protocols)
     found = ({seq for row in res.flow for seq, _ in row.results} | {seq for row in res.egomotion for seq in row.results}
              | {seq for row in res.depth for seq in row.results})

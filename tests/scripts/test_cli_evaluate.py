@@ -77,6 +77,17 @@ def test_tables_prints_the_method_row(evaluated, tmp_path, capsys):
     assert rc == 0 and err.strip().endswith("t.tex (replaced)") and (tmp_path / "t.tex").read_text() == again
 
 
+def test_tables_out_is_never_an_evaluation_it_reads(evaluated, capsys):
+    """``--out`` naming a metrics.json the tables are made from is refused: the table replaced the evaluation
+    (and the folder could not be tabulated again)."""
+    _, _, out, rc, _, _ = evaluated
+    assert rc == 0
+    before = (out / "metrics.json").read_text()
+    for source in (out, out / "metrics.json"):
+        rc, stdout, err = cli(capsys, "tables", source, "--out", out / "metrics.json")
+        assert rc == 2 and "is one of the metrics.json files the tables are made from" in err and not stdout
+    assert (out / "metrics.json").read_text() == before
+
 def test_tables_other_sequences(tmp_path, capsys):
     seq = make_sequence(tmp_path)
     pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V + np.array([0, 2.0]) / (t1 - t0))
