@@ -70,6 +70,8 @@ def trajectory_from_result(result_path: str | os.PathLike, gt_path: str | os.Pat
     for key in ("angular_velocity_rad_per_s", "linear_velocity"):
         if key not in res.extras:
             raise ValueError(f"{result_path}: {key}: missing key (a trajectory needs an egomotion result)")
+        if res.extras[key].shape[1:] != (3,):
+            raise ValueError(f"{result_path}: {key} has shape {res.extras[key].shape}, expected ({len(res)}, 3)")
     gt = MvsecGT(gt_path)
     if not gt.has("pose"):
         raise ValueError(f"{gt_path}: davis/left/pose: missing key (the GT trajectory)")

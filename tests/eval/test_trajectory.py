@@ -144,3 +144,17 @@ def test_cli_trajectory(seq, tmp_path, capsys):
                  "--no-name-check"]) == 0
     same = _gt_result(seq, tmp_path / "same.h5", attrs={"source_file": str(seq["data"])})
     assert main(["trajectory", "--gt", str(seq["gt"]), "--pred", str(same), "--out", str(out)]) == 0
+
+
+@pytest.mark.parametrize("key", ["angular_velocity_rad_per_s", "linear_velocity"])
+def test_velocities_of_another_shape_name_the_file_and_key(tmp_path, key):
+    """(K, 2) velocities: the file, the key and the shapes are named (the message was se3's "w must have shape
+    (..., 3), got (2,)", naming neither)."""
+    from tests.eval.test_evaluate import make_pred, make_sequence
+
+    small = make_sequence(tmp_path)
+    extras = {"angular_velocity_rad_per_s": np.zeros((16, 3)), "linear_velocity": np.ones((16, 3))}
+    extras[key] = np.zeros((16, 2))
+    pred = make_pred(tmp_path / "p.h5", small["data"], 1, lambda k, t0, t1: np.zeros(2), extras=extras)
+    with pytest.raises(ValueError, match=rf"p\.h5: {key} has shape \(16, 2\), expected \(16, 3\)"):
+        trajectory_from_result(pred, small["gt"])
