@@ -756,12 +756,35 @@ def _depth_figures(inp: _Inputs, ks: list[int], key: str, out_dir: Path, count: 
     return written
 
 
+def checked_gt_poses(gt_path, pts: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    """(P,) bool: the GT poses that hold no NaN/inf; an :class:`EvaluationError` naming ``gt_path`` where the pose
+    times are not strictly increasing (no pose can be interpolated then)."""
+    bad = np.flatnonzero(~(np.diff(pts) > 0))
+    if bad.size:
+        i = int(bad[0])
+        raise EvaluationError(f"{gt_path}: davis/left/pose_ts is not strictly increasing ({bad.size} step(s); "
+                              f"pose_ts[{i}] = {float(pts[i])!r}, pose_ts[{i + 1}] = {float(pts[i + 1])!r})")
+    return np.all(np.isfinite(poses), axis=(1, 2))
+
+
+def gt_pose_pair(pts: np.ndarray, poses: np.ndarray, finite: np.ndarray, t0: float, t1: float):
+    """``(T_w_c(t0), T_w_c(t1))`` interpolated from the GT poses (:func:`eval.metrics.pose_at`), or None where a
+    pose they are interpolated from holds NaN/inf (``finite``, :func:`checked_gt_poses`: no GT pose there). The
+    times lie inside ``[pts[0], pts[-1]]``."""
+    i0 = max(int(np.searchsorted(pts, t0, side="right")) - 1, 0)
+    i1 = min(int(np.searchsorted(pts, t1, side="left")), pts.size - 1)
+    if not finite[i0:i1 + 1].all():
+        return None
+    return pose_at(pts[i0:i1 + 1], poses[i0:i1 + 1], t0), pose_at(pts[i0:i1 + 1], poses[i0:i1 + 1], t1)
+
+
 def _evaluate_egomotion(inp: _Inputs, ks: list[int]) -> dict | None:
     if not isinstance(inp.gt, MvsecGT) or not inp.gt.has("pose"):
         return None
     pts, poses = inp.gt.pose_ts, inp.gt.poses()
     if pts.size < 2:
         return None
+    finite = checked_gt_poses(inp.gt_path, pts, poses)
     w = inp.pred.extras["angular_velocity_rad_per_s"]
     v = inp.pred.extras.get("linear_velocity")
     r_pred, r_gt, t_pred, t_gt, used, traj, t_used = [], [], [], [], [], [], []
@@ -774,10 +797,11 @@ def _evaluate_egomotion(inp: _Inputs, ks: list[int]) -> dict | None:
         vk = None if v is None else np.asarray(v[k], dtype=np.float64)
         if not np.all(np.isfinite(wk)) or (vk is not None and not np.all(np.isfinite(vk))):
             continue
-        T0, T1 = pose_at(pts, poses, t0), pose_at(pts, poses, t1)
-        rel = relative_pose(T0, T1)
-        if not np.all(np.isfinite(rel)):
+        pair = gt_pose_pair(pts, poses, finite, t0, t1)
+        if pair is None:
             continue  # no GT pose there (NaN in the GT file)
+        T0, T1 = pair
+        rel = relative_pose(T0, T1)
         rot, step = twist_to_pose(wk, np.zeros(3) if vk is None else vk, t1 - t0)
         r_pred.append(rot)
         r_gt.append(rel[:3, :3])

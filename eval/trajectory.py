@@ -35,7 +35,7 @@ from cmax.result_file import read_result
 from cmax.se3 import twist_to_pose
 from cmax.stereo import NO_MOTION_DEPTH
 from eval.figures import FigureError, save_figure_png
-from eval.metrics import pose_at, relative_pose
+from eval.metrics import relative_pose
 from eval.mvsec_gt import MvsecGT
 
 __all__ = ["STILL_STATUSES", "compare_trajectories", "result_trajectories", "save_trajectories_figure",
@@ -58,7 +58,7 @@ def trajectory_from_result(result_path: str | os.PathLike, gt_path: str | os.Pat
             the GT poses' time range; with ``check_names``, a GT file named for another sequence than the
             result's ``source_file`` (as ``cmax evaluate`` checks).
     """
-    from eval.evaluate import sequence_name_mismatch
+    from eval.evaluate import checked_gt_poses, gt_pose_pair, sequence_name_mismatch
 
     if scale not in _SCALES:
         raise ValueError(f"scale must be one of {_SCALES}, got {scale!r}")
@@ -76,6 +76,7 @@ def trajectory_from_result(result_path: str | os.PathLike, gt_path: str | os.Pat
     if not gt.has("pose"):
         raise ValueError(f"{gt_path}: davis/left/pose: missing key (the GT trajectory)")
     pts, poses = gt.pose_ts, gt.poses()
+    finite = checked_gt_poses(gt_path, pts, poses)
     w_all = np.asarray(res.extras["angular_velocity_rad_per_s"], np.float64)
     v_all = np.asarray(res.extras["linear_velocity"], np.float64)
     gt_xyz, est_xyz, ts = [], [], []
@@ -86,12 +87,13 @@ def trajectory_from_result(result_path: str | os.PathLike, gt_path: str | os.Pat
         # a still window: no translation; its rotation the file's (zero, or a gyro's: module docstring)
         w_k, v_k = (w_all[k], np.zeros(3)) if still else (w_all[k], v_all[k])
         ok = (still or res.status[k] == "ok") and np.all(np.isfinite(w_k)) and np.all(np.isfinite(v_k))
-        if not (ok and pts[0] <= t0 and t1 <= pts[-1]):
+        pair = gt_pose_pair(pts, poses, finite, t0, t1) if ok and pts[0] <= t0 and t1 <= pts[-1] else None
+        if pair is None:  # (flagged, outside the GT poses, or no GT pose there: NaN in the GT file)
             last_t1 = None  # the chain restarts after this window
             continue
         if last_t1 is not None and t0 < last_t1 - tol_s:
             continue  # overlaps the previous window
-        T0, T1 = pose_at(pts, poses, t0), pose_at(pts, poses, t1)
+        T0, T1 = pair
         if last_t1 is None or abs(t0 - last_t1) > tol_s:
             T_est = T0.copy()
             gt_xyz.append(T0[:3, 3])

@@ -584,6 +584,30 @@ def test_egomotion_hook(seq, tmp_path):
     assert all(r["arpe_deg"] is None for r in m5["windows"])
 
 
+def test_a_gt_pose_that_is_nan_leaves_out_its_windows_and_unsorted_pose_times_are_refused(seq, tmp_path):
+    """A NaN GT pose leaves out of the egomotion the windows interpolated from it (the code meant to; the whole
+    evaluation raised a bare MetricsError); pose times that do not increase are an error naming the GT file."""
+    import h5py
+
+    with MvsecData(seq["data"]) as d:
+        w, v = body_velocities(d.frame_windows(1))
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V,
+                     extras={"angular_velocity_rad_per_s": w, "linear_velocity": v})
+    with h5py.File(seq["gt"], "r+") as f:
+        f["davis/left/pose"][3] = np.nan
+    m = run(seq, pred, tmp_path / "out", figures=1)
+    e = m["egomotion"]
+    assert 0 < e["n_windows"] < 16 and e["arpe_deg"] < 1e-3 and e["arre_rad"] < 1e-6
+    pose_t = seq["gt_ts"]  # (the poses' times are the GT flow's)
+    for r in m["windows"]:
+        near = (pose_t[2] < r["t1_s"]) and (r["t0_s"] < pose_t[4])  # interpolated from pose 3
+        assert (r.get("arre_rad") is None) == near, r
+    with h5py.File(seq["gt"], "r+") as f:
+        f["davis/left/pose"][3] = f["davis/left/pose"][2]
+        f["davis/left/pose_ts"][3] = f["davis/left/pose_ts"][2]
+    with pytest.raises(EvaluationError, match=r"seq_gt\.hdf5: davis/left/pose_ts is not strictly increasing"):
+        run(seq, pred, tmp_path / "out2")
+
 def test_depth_hook(seq, tmp_path):
     k = 16
     pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V,

@@ -158,3 +158,27 @@ def test_velocities_of_another_shape_name_the_file_and_key(tmp_path, key):
     pred = make_pred(tmp_path / "p.h5", small["data"], 1, lambda k, t0, t1: np.zeros(2), extras=extras)
     with pytest.raises(ValueError, match=rf"p\.h5: {key} has shape \(16, 2\), expected \(16, 3\)"):
         trajectory_from_result(pred, small["gt"])
+
+
+def test_a_nan_gt_pose_restarts_the_chain_and_unsorted_pose_times_are_named(tmp_path):
+    """A NaN GT pose: the windows interpolated from it are left out and the chain restarts after them (as after a
+    flagged window); pose times that do not increase: an error naming the GT file (it named neither)."""
+    import h5py
+
+    from tests.eval.test_evaluate import body_velocities, make_pred, make_sequence
+
+    small = make_sequence(tmp_path)
+    with MvsecData(small["data"]) as d:
+        w, v = body_velocities(d.frame_windows(1))
+    pred = make_pred(tmp_path / "p.h5", small["data"], 1, lambda k, t0, t1: np.zeros(2),
+                     extras={"angular_velocity_rad_per_s": w, "linear_velocity": v})
+    full = trajectory_from_result(pred, small["gt"])
+    with h5py.File(small["gt"], "r+") as f:
+        f["davis/left/pose"][3] = np.nan
+    gt_xyz, est_xyz, ts = trajectory_from_result(pred, small["gt"])
+    assert 0 < ts.size < full[2].size and np.all(np.isfinite(est_xyz))
+    np.testing.assert_allclose(est_xyz, gt_xyz, atol=1e-9)  # the GT velocities, restarted from the GT pose
+    with h5py.File(small["gt"], "r+") as f:
+        f["davis/left/pose_ts"][3] = f["davis/left/pose_ts"][2]
+    with pytest.raises(ValueError, match=r"seq_gt\.hdf5: davis/left/pose_ts is not strictly increasing"):
+        trajectory_from_result(pred, small["gt"])
