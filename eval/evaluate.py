@@ -1104,9 +1104,12 @@ def evaluate_flow(data_path, gt_path, pred_path, dt: int, protocol: str | FlowPr
         # interrupted or failed drawing leaves the earlier evaluation whole, never beside figures it did not draw
         stage = Path(tempfile.mkdtemp(prefix=temp_prefix("figures"), suffix=".tmp", dir=out_dir))
         try:
-            metrics["figures"] = _evaluate_extras_and_draw(inp, metrics, records, parts.records, eligible, sec,
-                                                           protocol, outdoor, stage, figures, sequence, method, dt,
-                                                           time_tol_s)
+            try:
+                metrics["figures"] = _evaluate_extras_and_draw(inp, metrics, records, parts.records, eligible, sec,
+                                                               protocol, outdoor, stage, figures, sequence, method,
+                                                               dt, time_tol_s)
+            except MvsecGTError as exc:  # the GT file's depth or poses, read only here
+                raise EvaluationError(str(exc)) from exc
             metrics["windows"] = records
             path = out_dir / "metrics.json"
             # the new metrics.json is written whole first (a full disk fails here, before anything is

@@ -608,6 +608,28 @@ def test_a_gt_pose_that_is_nan_leaves_out_its_windows_and_unsorted_pose_times_ar
     with pytest.raises(EvaluationError, match=r"seq_gt\.hdf5: davis/left/pose_ts is not strictly increasing"):
         run(seq, pred, tmp_path / "out2")
 
+def test_a_gt_depth_or_pose_key_of_another_length_is_an_evaluation_error(seq, tmp_path):
+    """The GT file's depth and poses are read after the flow: a bad one is an EvaluationError naming the file
+    and key (it was a bare MvsecGTError, which the command line printed as a traceback)."""
+    import h5py
+
+    with MvsecData(seq["data"]) as d:
+        w, v = body_velocities(d.frame_windows(1))
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V,
+                     extras={"depth_m": np.full((16, H, W), 5.5, np.float32), "angular_velocity_rad_per_s": w,
+                             "linear_velocity": v})
+    for key in ("depth_image_rect_ts", "pose_ts"):
+        with h5py.File(seq["gt"], "r+") as f:
+            ts = f[f"davis/left/{key}"][()]
+            del f[f"davis/left/{key}"]
+            f[f"davis/left/{key}"] = ts[:3]
+        with pytest.raises(EvaluationError, match=rf"seq_gt\.hdf5: davis/left/{key} has shape \(3,\)"):
+            run(seq, pred, tmp_path / f"out_{key}")
+        assert not (tmp_path / f"out_{key}" / "metrics.json").exists()
+        with h5py.File(seq["gt"], "r+") as f:
+            del f[f"davis/left/{key}"]
+            f[f"davis/left/{key}"] = ts
+
 def test_depth_hook(seq, tmp_path):
     k = 16
     pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V,
