@@ -77,7 +77,8 @@ Optional depth and egomotion (used when the result file has these extra per-wind
 
 * ``depth_m`` (K, H, W) metres, or ``inverse_depth`` (K, H, W) 1/m (``depth = 1 / inverse_depth``;
   non-positive values are infinite depth, NaN no estimate): compared with the GT depth frame nearest to ``t0``
-  (within half a GT depth interval; ``depth_image_raw`` where the GT file has it, since predictions
+  (within half a GT depth interval, the GT flow's for a single depth frame; the depth times must be finite and
+  increasing; ``depth_image_raw`` where the GT file has it, since predictions
   and events are on the raw, unrectified pixel grid, else ``depth_image_rect``; recorded as
   ``depth_details["gt_key"]``) over pixels with events, at 10/20/30 m
   (:func:`eval.metrics.depth_errors`, MVSEC.md section 5; predictions capped at 30 m, below; a NaN or
@@ -644,7 +645,15 @@ def _depth_times(inp: _Inputs):
     dts = inp.gt.depth_raw_ts if raw else inp.gt.depth_ts
     if dts.size == 0:
         return None
-    return dts, 0.5 * float(np.median(np.diff(dts))) if dts.size > 1 else float("inf"), raw
+    # (a NaN time was every window's nearest frame, and decreasing times matched none: both silently)
+    if not np.all(np.isfinite(dts)) or np.any(np.diff(dts) <= 0):
+        key = "depth_image_raw_ts" if raw else "depth_image_rect_ts"
+        raise EvaluationError(f"{inp.gt_path}: davis/left/{key} must be finite and strictly increasing "
+                              f"({int(np.sum(~np.isfinite(dts)))} not finite, {int(np.sum(np.diff(dts) <= 0))} "
+                              "steps not increasing)")
+    # one depth frame has no spacing of its own: the GT flow's (MVSEC's depth and flow share their times), where it
+    # matched every window however far from it
+    return dts, 0.5 * float(np.median(np.diff(dts if dts.size > 1 else inp.gt_ts))), raw
 
 
 def _frame_scores(frame, skipped: dict | None = None) -> dict:

@@ -630,6 +630,37 @@ def test_a_gt_depth_or_pose_key_of_another_length_is_an_evaluation_error(seq, tm
             del f[f"davis/left/{key}"]
             f[f"davis/left/{key}"] = ts
 
+def test_gt_depth_times_that_cannot_be_matched_are_refused_and_one_frame_is_matched_near_it(seq, tmp_path):
+    """GT depth times with a NaN (it was every window's nearest frame) or decreasing (no window matched, silently)
+    are an error naming the key; a single GT depth frame is matched only within half the GT flow's spacing (it
+    was matched to every window, however far)."""
+    import h5py
+
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V,
+                     extras={"depth_m": np.full((16, H, W), 5.5, np.float32)})
+    key = "davis/left/depth_image_rect_ts"
+    with h5py.File(seq["gt"], "r") as f:
+        ts, depth = f[key][()], f["davis/left/depth_image_rect"][()]
+
+    def set_gt(new_ts, new_depth=None):
+        with h5py.File(seq["gt"], "r+") as f:
+            for k, v in ((key, new_ts), ("davis/left/depth_image_rect", new_depth)):
+                if v is not None:
+                    del f[k]
+                    f[k] = v
+
+    for i, bad in enumerate((np.where(np.arange(ts.size) == 2, np.nan, ts), ts[::-1].copy())):
+        set_gt(bad)
+        with pytest.raises(EvaluationError, match="depth_image_rect_ts must be finite and strictly increasing"):
+            run(seq, pred, tmp_path / f"out{i}")
+    set_gt(ts[:1] - 100.0, depth[:1])  # one frame, 100 s before the windows
+    m = run(seq, pred, tmp_path / "far")
+    assert "depth" not in m and m["depth_details"]["skipped"] == {"no_gt_depth_or_events": 16}
+    first = m["windows"][0]["t0_s"]
+    set_gt(np.array([first]), depth[:1])  # one frame at the first window's start: that window alone
+    m = run(seq, pred, tmp_path / "near")
+    assert m["depth"]["10"] == pytest.approx(0.5) and m["depth_details"]["per_threshold"]["10"]["n_frames"] == 1
+
 def test_depth_hook(seq, tmp_path):
     k = 16
     pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V,
