@@ -69,6 +69,8 @@ Output, in ``out_dir`` (written atomically; nothing half-written):
   (``depth_KKKKK.png``, :func:`eval.figures.save_depth_figure`) and, with egomotion, the trajectory
   (:func:`eval.figures.save_trajectory_figure`) and each window's errors over the sequence beside its GT
   motion (``egomotion_errors.png``, :func:`eval.figures.save_egomotion_errors_figure`).
+* ``.evaluate_commit/``: only between the commit of a new evaluation and the end of its move into place (a
+  SIGKILL there): the next evaluation into ``out_dir`` moves the rest of it in first (``_finish_commit``).
 * ``.evaluate_parts/``: the per-window cache (``manifest.json`` and ``windows.jsonl``, one JSON
   record per finished window). ``resume=True`` reuses it when the inputs and settings are unchanged
   (otherwise an error says what changed); without ``resume`` it is discarded.
@@ -127,7 +129,7 @@ import numpy as np
 from tqdm import tqdm
 
 from cmax import interrupts
-from cmax.atomic import atomic_path, temp_prefix, write_text_atomic
+from cmax.atomic import DISK_FULL, sweep_once, temp_prefix, write_text_atomic
 from cmax.events import EventsError
 from cmax.mvsec import MvsecData, MvsecFormatError
 from cmax.result_file import ResultFileError, inverse_depth_is_metric, read_result, read_window_flow
@@ -474,6 +476,31 @@ def _replace_earlier(out_dir: Path, files: dict, dt: int, protocol: FlowProtocol
         raise EvaluationError(f"{prior} holds an evaluation of other inputs (its {', '.join(diffs)} differ); pass "
                               "overwrite (`cmax evaluate --overwrite`) to replace it, or use another --out folder")
     return [str(f) for f in old.get("figures") or []]
+
+
+#: ``out_dir``'s folder of a committed evaluation not yet moved into place (:func:`_finish_commit`)
+COMMIT_DIR = ".evaluate_commit"
+#: the new ``metrics.json`` there (another name: ``cmax tables`` reads every ``metrics.json`` under a folder)
+STAGED_METRICS = "metrics.staged.json"
+
+
+def _finish_commit(out_dir: Path) -> None:
+    """Move a committed evaluation (``out_dir/COMMIT_DIR``: its ``metrics.json`` as :data:`STAGED_METRICS`, the
+    figures it lists and ``drop.json``, the earlier figures it did not draw again) into place: the figures, then
+    ``metrics.json``, then the dropped figures removed. Where a SIGKILL stopped this between two renames, the next
+    call finishes it (the rename that made COMMIT_DIR was the commit: its files are never half-written)."""
+    commit = out_dir / COMMIT_DIR
+    if not commit.is_dir():
+        return
+    staged = _read_json(commit / STAGED_METRICS)
+    if isinstance(staged, dict):  # (else moved in already)
+        for rel in staged.get("figures") or []:
+            if (commit / rel).is_file():
+                (out_dir / rel).parent.mkdir(parents=True, exist_ok=True)
+                os.replace(commit / rel, out_dir / rel)
+        os.replace(commit / STAGED_METRICS, out_dir / "metrics.json")
+    _drop_old_figures(out_dir, _read_json(commit / "drop.json") or [], [])
+    shutil.rmtree(commit)
 
 
 def _drop_old_figures(out_dir: Path, old: list[str], new: list[str]) -> None:
@@ -1071,6 +1098,7 @@ def evaluate_flow(data_path, gt_path, pred_path, dt: int, protocol: str | FlowPr
                     "pred": _file_id(inp.pred_path), "dt": dt, "camera": camera,
                     "protocol": protocol.to_dict(), "sequence": sequence, "outdoor": outdoor,
                     "section": sec_info, "time_tol_s": time_tol_s}
+        _finish_commit(out_dir)  # an earlier evaluation stopped (SIGKILL) while it was moved into place
         # a resume checks its inputs against the parts' manifest; without parts to resume, as a new run
         resuming = resume and _read_json(out_dir / PARTS_DIR / "manifest.json") is not None
         old_figures = [] if resuming else _replace_earlier(
@@ -1111,6 +1139,7 @@ def evaluate_flow(data_path, gt_path, pred_path, dt: int, protocol: str | FlowPr
         eligible = [r["k"] for r in records if not r["status"].startswith(("pred_not_ok", "outside_section"))]
         # the figures are drawn into a temporary folder and moved into place with the new metrics.json: an
         # interrupted or failed drawing leaves the earlier evaluation whole, never beside figures it did not draw
+        sweep_once(out_dir)  # (the stages of killed runs)
         stage = Path(tempfile.mkdtemp(prefix=temp_prefix("figures"), suffix=".tmp", dir=out_dir))
         try:
             try:
@@ -1121,17 +1150,24 @@ def evaluate_flow(data_path, gt_path, pred_path, dt: int, protocol: str | FlowPr
                 raise EvaluationError(str(exc)) from exc
             metrics["windows"] = records
             path = out_dir / "metrics.json"
-            # the new metrics.json is written whole first (a full disk fails here, before anything is
-            # replaced), then the figures are moved in (renames), then it is moved in itself; a Ctrl-C waits
-            # for the renames to finish (it would leave the earlier metrics.json beside new figures)
-            with interrupts.deferred(), atomic_path(path) as tmp:
-                tmp.write_text(_json_text(metrics), encoding="utf-8")
-                for rel in metrics["figures"]:
-                    (out_dir / rel).parent.mkdir(parents=True, exist_ok=True)
-                    os.replace(stage / rel, out_dir / rel)
+            # the new metrics.json is written whole beside the figures first (a full disk fails here, before
+            # anything is replaced), with the earlier figures to drop; the stage's rename to COMMIT_DIR commits
+            # them, and _finish_commit moves them in (renames: the figures, then metrics.json), which the next
+            # evaluation into out_dir finishes where a SIGKILL stopped it; a Ctrl-C waits for the renames
+            try:
+                (stage / STAGED_METRICS).write_text(_json_text(metrics), encoding="utf-8")
+            except OSError as exc:
+                if exc.errno in DISK_FULL:  # (named by its place, not the stage's)
+                    raise OSError(exc.errno, f"{exc.strerror or 'No space left on device'} writing {path}") from exc
+                raise
+            (stage / "drop.json").write_text(json.dumps(sorted(set(old_figures) - set(metrics["figures"]))),
+                                             encoding="utf-8")
+            with interrupts.deferred():
+                _finish_commit(out_dir)  # (none is left: the run finished any at its start)
+                os.rename(stage, out_dir / COMMIT_DIR)
+                _finish_commit(out_dir)
         finally:
             shutil.rmtree(stage, ignore_errors=True)
-        _drop_old_figures(out_dir, old_figures, metrics["figures"])
         result = json.loads(path.read_text())
         result["path"] = str(path)
         return result

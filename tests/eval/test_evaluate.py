@@ -488,6 +488,50 @@ def test_a_ctrl_c_during_the_figure_renames_waits_for_them(seq, tmp_path, monkey
     assert m["sequence_metrics"] == ref["sequence_metrics"]
 
 
+def test_an_evaluation_killed_between_its_renames_is_finished_by_the_next(seq, tmp_path, monkeypatch):
+    """A SIGKILL between the renames that move a new evaluation into place (here: after its first figure) left
+    the earlier metrics.json beside a figure of the new one, for good: the rest of the new one was gone. Now the
+    new evaluation was committed before its first rename, and the next evaluation into the folder finishes
+    moving it in before it looks at what the folder holds."""
+    import os
+    from pathlib import Path
+
+    class Killed(BaseException):
+        pass
+
+    out = tmp_path / "out"
+    run(seq, make_pred(tmp_path / "a.h5", seq["data"], 1, lambda k, t0, t1: V * 0.8), out, figures=2)
+    old = {name: (out / "figures" / name).read_bytes() for name in ("window_00000.png", "window_00015.png")}
+    new_pred = make_pred(tmp_path / "b.h5", seq["data"], 1, lambda k, t0, t1: V * 0.5)
+    real = os.replace
+    moved = []
+
+    def replace(src, dst):
+        if Path(dst).parent == out / "figures":
+            if moved:
+                raise Killed  # (the process dies here: nothing after this line of the run happens)
+            moved.append(Path(dst).name)
+        return real(src, dst)
+
+    monkeypatch.setattr(ev_mod.os, "replace", replace)
+    with pytest.raises(Killed):
+        run(seq, new_pred, out, figures=2, overwrite=True)
+    monkeypatch.setattr(ev_mod.os, "replace", real)
+    assert moved == ["window_00000.png"]
+    # meanwhile the folder tabulates as the earlier evaluation (the committed one is not a second metrics.json)
+    assert load_results([out]).flow[0].results["seq", 1] == (pytest.approx(0.2 * 2.1, rel=0.05), 0.0)
+    # the next evaluation into the folder (here one of other inputs, refused) finds the new one whole
+    with pytest.raises(EvaluationError, match="holds an evaluation of other inputs"):
+        run(seq, make_pred(tmp_path / "c.h5", seq["data"], 1, lambda k, t0, t1: V), out, figures=2)
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["files"]["pred"] == str(new_pred.resolve())
+    assert m["figures"] == ["figures/window_00000.png", "figures/window_00015.png"]
+    for name, before in old.items():
+        assert (out / "figures" / name).read_bytes() != before  # both the new evaluation's
+    assert sorted(p.name for p in out.iterdir()) == [".evaluate_parts", "figures", "metrics.json"]
+    ref = run(seq, new_pred, tmp_path / "ref")
+    assert m["sequence_metrics"] == ref["sequence_metrics"]
+
 # ------------------------------------------------------------------------------------- depth, egomotion
 
 def body_velocities(windows):
