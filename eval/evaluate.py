@@ -951,6 +951,12 @@ def _warn_outside_flow_region(attrs: dict, region: np.ndarray, protocol: str) ->
                       "--full-sensor)", stacklevel=3)
 
 
+def _not_scored(metrics: dict, text: str) -> None:
+    """A score the result holds the arrays for that cannot be made: a warning and a note in ``metrics``."""
+    metrics.setdefault("notes", []).append(text)
+    warnings.warn(text, stacklevel=3)
+
+
 def _evaluate_extras_and_draw(inp: _Inputs, metrics: dict, records: list, by_k: dict, eligible: list, sec,
                               protocol, outdoor: bool, stage: Path, figures: int, sequence: str, method: str,
                               dt: int, time_tol_s: float) -> list[str]:
@@ -972,7 +978,10 @@ def _evaluate_extras_and_draw(inp: _Inputs, metrics: dict, records: list, by_k: 
         inside, source = _rectified_region(inp)
         d = _evaluate_depth(inp, depth_ks, depth_key, align,
                             None if inside is None else {"inside": inside, "beyond": ~inside})
-        if d is not None:
+        if d is None:
+            _not_scored(metrics, f"the result's {depth_key} is not scored: {inp.gt_path} holds no GT depth "
+                                 "(davis/left/depth_image_raw or depth_image_rect)")
+        else:
             for name in ("depth", "depth_scale_aligned"):
                 if name in d:
                     metrics[name] = d[name]
@@ -986,8 +995,14 @@ def _evaluate_extras_and_draw(inp: _Inputs, metrics: dict, records: list, by_k: 
             if figures > 0:
                 fig_paths += _depth_figures(inp, depth_ks, depth_key, stage, figures, sequence, method,
                                             align)
+    if "linear_velocity" in inp.pred.extras and "angular_velocity_rad_per_s" not in inp.pred.extras:
+        _not_scored(metrics, "the result's linear_velocity is not scored: it has no angular_velocity_rad_per_s (a "
+                             "window's pose needs both)")
     if "angular_velocity_rad_per_s" in inp.pred.extras:
         e = _evaluate_egomotion(inp, eligible)
+        if e is None:
+            _not_scored(metrics, f"the result's velocities are not scored: {inp.gt_path} holds no GT poses "
+                                 "(davis/left/pose, two at least)")
         if e is not None and "egomotion" in e:
             metrics["egomotion"] = e["egomotion"]
             gt_xyz, est_xyz, ts = _trajectory(e["trajectory"], time_tol_s)

@@ -705,6 +705,35 @@ def test_gt_depth_times_that_cannot_be_matched_are_refused_and_one_frame_is_matc
     m = run(seq, pred, tmp_path / "near")
     assert m["depth"]["10"] == pytest.approx(0.5) and m["depth_details"]["per_threshold"]["10"]["n_frames"] == 1
 
+def test_a_depth_or_motion_that_cannot_be_scored_is_said(seq, tmp_path):
+    """A result's depth or velocities that the GT has nothing to score against (or a linear velocity without the
+    angular one) get a warning and a note in metrics.json: they were left out without a word."""
+    import h5py
+
+    with MvsecData(seq["data"]) as d:
+        w, v = body_velocities(d.frame_windows(1))
+    depth = np.full((16, H, W), 5.5, np.float32)
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V,
+                     extras={"depth_m": depth, "angular_velocity_rad_per_s": w, "linear_velocity": v})
+    only_v = make_pred(tmp_path / "v.h5", seq["data"], 1, lambda k, t0, t1: V, extras={"linear_velocity": v})
+    with pytest.warns(UserWarning, match="linear_velocity is not scored: it has no angular_velocity_rad_per_s"):
+        m = run(seq, only_v, tmp_path / "out_v")
+    assert "egomotion" not in m and "rotation" not in m and "no angular_velocity_rad_per_s" in m["notes"][0]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert "notes" not in run(seq, pred, tmp_path / "out_all")  # everything scored: nothing said
+    with h5py.File(seq["gt"], "r+") as f:
+        for key in ("pose", "pose_ts", "depth_image_rect", "depth_image_rect_ts"):
+            del f[f"davis/left/{key}"]
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        m = run(seq, pred, tmp_path / "out")
+    said = [str(c.message) for c in caught]
+    assert any("depth_m is not scored" in t and "holds no GT depth" in t for t in said)
+    assert any("velocities are not scored" in t and "holds no GT poses" in t for t in said)
+    assert "depth" not in m and "egomotion" not in m and len(m["notes"]) == 2
+    assert m["sequence_metrics"]["n_windows"] == 16  # the flow is scored all the same
+
 def test_depth_hook(seq, tmp_path):
     k = 16
     pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V,
