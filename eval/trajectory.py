@@ -76,6 +76,8 @@ def trajectory_from_result(result_path: str | os.PathLike, gt_path: str | os.Pat
     if not gt.has("pose"):
         raise ValueError(f"{gt_path}: davis/left/pose: missing key (the GT trajectory)")
     pts, poses = gt.pose_ts, gt.poses()
+    if pts.size < 2:
+        raise ValueError(f"{gt_path}: davis/left/pose holds {pts.size} poses (the GT trajectory needs two at least)")
     finite = checked_gt_poses(gt_path, pts, poses)
     w_all = np.asarray(res.extras["angular_velocity_rad_per_s"], np.float64)
     v_all = np.asarray(res.extras["linear_velocity"], np.float64)

@@ -182,3 +182,22 @@ def test_a_nan_gt_pose_restarts_the_chain_and_unsorted_pose_times_are_named(tmp_
         f["davis/left/pose_ts"][3] = f["davis/left/pose_ts"][2]
     with pytest.raises(ValueError, match=r"seq_gt\.hdf5: davis/left/pose_ts is not strictly increasing"):
         trajectory_from_result(pred, small["gt"])
+
+
+def test_a_gt_without_two_poses_is_named(tmp_path):
+    """A GT pose key holding no pose (or one): an error naming the file and key (an IndexError traceback)."""
+    import h5py
+
+    from tests.eval.test_evaluate import body_velocities, make_pred, make_sequence
+
+    small = make_sequence(tmp_path)
+    with MvsecData(small["data"]) as d:
+        w, v = body_velocities(d.frame_windows(1))
+    pred = make_pred(tmp_path / "p.h5", small["data"], 1, lambda k, t0, t1: np.zeros(2),
+                     extras={"angular_velocity_rad_per_s": w, "linear_velocity": v})
+    with h5py.File(small["gt"], "r+") as f:
+        for key, empty in (("pose", np.zeros((0, 4, 4))), ("pose_ts", np.zeros(0))):
+            del f[f"davis/left/{key}"]
+            f[f"davis/left/{key}"] = empty
+    with pytest.raises(ValueError, match=r"seq_gt\.hdf5: davis/left/pose holds 0 poses"):
+        trajectory_from_result(pred, small["gt"])
