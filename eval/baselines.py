@@ -9,8 +9,8 @@ velocity (m/s), ``depth_m`` = the mean depth, and the dense flow of that motion
 (:class:`cmax.motion_models.DenseRigidBasis`).
 
 Training statistics (:func:`training_statistics`): the mean over every valid GT depth pixel (finite,
-> 0) of every depth frame, and the mean over every pair of consecutive GT poses of the relative
-translation (in the earlier camera's frame) divided by their time step.
+> 0) of every depth frame, and the mean over every pair of consecutive GT poses (finite: a pair with a NaN pose
+is skipped) of the relative translation (in the earlier camera's frame) divided by their time step.
 """
 
 from __future__ import annotations
@@ -68,9 +68,15 @@ def training_statistics(gt_paths: Sequence) -> TrainingStatistics:
                 depth_n += int(d.size)
             ts, poses = gt.pose_ts, gt.poses()
             if ts.size >= 2:
-                rel = relative_pose(poses[:-1], poses[1:])
-                vel_sum += (rel[:, :3, 3] / np.diff(ts)[:, None]).sum(axis=0)
-                vel_n += ts.size - 1
+                if not np.all(np.diff(ts) > 0):  # (a zero step made the mean velocity infinite)
+                    raise MvsecGTError(f"{path}: davis/left/pose_ts is not strictly increasing (the velocities are "
+                                       "pose steps over time steps)")
+                # the pairs with a NaN/inf pose skipped, as invalid depth pixels are (no GT pose there)
+                pair = np.all(np.isfinite(poses), axis=(1, 2))
+                pair = pair[:-1] & pair[1:]
+                rel = relative_pose(poses[:-1][pair], poses[1:][pair])
+                vel_sum += (rel[:, :3, 3] / np.diff(ts)[pair][:, None]).sum(axis=0)
+                vel_n += int(pair.sum())
     if depth_n == 0 or vel_n == 0:
         raise MvsecGTError(f"no valid GT depth pixel ({depth_n}) or pose pair ({vel_n}) in {list(map(str, gt_paths))}")
     return TrainingStatistics(depth_sum / depth_n, vel_sum / vel_n, depth_n, vel_n)

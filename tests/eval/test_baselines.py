@@ -64,6 +64,24 @@ def test_statistics_and_baseline(tmp_path):
     assert "inverse_depth_unit" not in attrs and "relative_inverse_depth_unit" not in attrs
 
 
+def test_a_nan_gt_pose_is_skipped_and_unsorted_pose_times_are_named(tmp_path):
+    """A NaN pose leaves its two pairs out of the mean velocity (it raised a bare MetricsError); pose times that
+    do not increase are an error naming the file (a zero step made the velocity infinite, and the baseline's
+    flow then raised a ValueError)."""
+    import h5py
+
+    rng = np.random.default_rng(0)
+    a = _gt(tmp_path / "a_gt.hdf5", 2.0, 4.0, rng)
+    with h5py.File(a, "r+") as f:
+        f["davis/left/pose"][4] = np.nan
+    stats = training_statistics([a])
+    assert stats.n_pose_pairs == 8
+    np.testing.assert_allclose(stats.mean_velocity_m_per_s, [0.2, 0.0, 2.0], atol=1e-9)
+    with h5py.File(a, "r+") as f:
+        f["davis/left/pose_ts"][4] = f["davis/left/pose_ts"][3]
+    with pytest.raises(MvsecGTError, match=r"a_gt\.hdf5: davis/left/pose_ts is not strictly increasing"):
+        training_statistics([a])
+
 def test_missing_gt_is_an_error(tmp_path):
     with pytest.raises(MvsecGTError, match="at least one"):
         training_statistics([])
