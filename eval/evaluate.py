@@ -43,7 +43,7 @@ Output, in ``out_dir`` (written atomically; nothing half-written):
      "protocol": FlowProtocol.to_dict(), "outdoor": bool, "section": {...} | null,
      "files": {"data", "gt", "pred"}, "pred_attrs": {...},
      "sequence_metrics": {"aee", "outlier_pct", "n_windows", "n_empty", "n_pixels",
-                          "n_windows_total", "status_counts",
+                          "n_windows_total", "status_counts", "n_data_frame_windows",
                           "zero_flow_aee", "zero_flow_outlier_pct"},  # absent if no window was scored;
                                                # zero_flow_*: zero flow's scores on the same pixels
                                                # ("zero_flow_note" instead where a --resume met windows
@@ -410,6 +410,8 @@ class _Inputs:
         self.frames = frames
         self.frame_ranges = {}  # frame index -> (e0, e1), the events t0 <= t < t1 per the data file
         windows = self.data.frame_windows(dt) if len(self.pred) else []
+        # the data's frame windows for dt (frames i -> i + dt), of which a result may hold part (--frame-step)
+        self.n_data_windows = max(int(self.frame_ts.size) - dt, 0)
         for i, (_, _, e0, e1) in enumerate(windows):
             self.frame_ranges[i] = (e0, e1)
         self.index_mismatches = 0
@@ -1147,6 +1149,8 @@ def evaluate_flow(data_path, gt_path, pred_path, dt: int, protocol: str | FlowPr
             for r in records:
                 counts[r["status"].split(":")[0]] = counts.get(r["status"].split(":")[0], 0) + 1
             metrics["flow_not_evaluated"] = {"n_windows_total": len(records), "status_counts": counts}
+        # the data's own frame windows for dt: a result of fewer is scored on those it has, which the count says
+        (metrics.get("sequence_metrics") or metrics["flow_not_evaluated"])["n_data_frame_windows"] = inp.n_data_windows
         if inp.index_mismatches:
             metrics["notes"] = [f"{inp.index_mismatches} windows' event_i0/event_i1 differ from the data "
                                 "file's frame windows; the data file's ranges were used"]

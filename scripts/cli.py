@@ -848,6 +848,8 @@ def _run_evaluate(args) -> int:
         flagged = ", ".join(f"{k}: {v}" for k, v in sorted(counts.items()))
         print(f"{head}: AEE {s['aee']:.3f} px, {s['outlier_pct']:.2f} % outliers over {s['n_windows']} of "
               f"{s['n_windows_total']} windows" + (f" (flagged: {flagged})" if flagged else "")
+              + (f" (the result holds {s['n_windows_total']} of the data's {s['n_data_frame_windows']} frame windows)"
+                 if s.get("n_data_frame_windows", 0) > s["n_windows_total"] else "")
               + (f"; zero flow there: {s['zero_flow_aee']:.3f} px, {s['zero_flow_outlier_pct']:.2f} %"
                  if "zero_flow_aee" in s else f"; {s['zero_flow_note']}" if "zero_flow_note" in s else ""))
     else:

@@ -60,6 +60,22 @@ def test_evaluate_prints_the_egomotion_means_and_medians(tmp_path, capsys):
     assert max(m["windows"], key=lambda r: r["arpe_deg"])["k"] == 3
 
 
+def test_evaluate_says_when_the_result_holds_part_of_the_data_windows(tmp_path, capsys):
+    """A result of 2 of the data's 16 frame windows scored "over 2 of 2 windows", as a whole one would; the
+    data's count is now in metrics.json and the summary says it."""
+    seq = make_sequence(tmp_path)
+    with MvsecData(seq["data"]) as d:
+        windows = d.frame_windows(1)
+    part = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V, windows=windows[:2])
+    whole = make_pred(tmp_path / "w.h5", seq["data"], 1, lambda k, t0, t1: V)
+    for pred, said in ((part, True), (whole, False)):
+        rc, stdout, err = cli(capsys, "evaluate", "--data", seq["data"], "--gt", seq["gt"], "--pred", pred, "--dt", 1,
+                              "--out", tmp_path / pred.stem, "--no-progress", "--figures", 0)
+        assert rc == 0, err
+        assert ("the result holds 2 of the data's 16 frame windows" in stdout) == said
+        m = json.loads((tmp_path / pred.stem / "metrics.json").read_text())
+        assert m["sequence_metrics"]["n_data_frame_windows"] == 16
+
 def test_tables_prints_the_method_row(evaluated, tmp_path, capsys):
     _, _, out, rc, _, _ = evaluated
     assert rc == 0
