@@ -988,6 +988,11 @@ def _evaluate_extras_and_draw(inp: _Inputs, metrics: dict, records: list, by_k: 
                 if name in d:
                     metrics[name] = d[name]
             metrics["depth_details"] = {**d["details"], "n_depth_only_windows": len(depth_only)}
+            if not any(name in d for name in ("depth", "depth_scale_aligned")):
+                skipped = d["details"].get("skipped") or {}
+                _not_scored(metrics, f"the result's {depth_key} is not scored: none of its {len(depth_ks)} windows "
+                                     "has a GT depth frame within half a depth interval of its start and events "
+                                     f"(depth_details.skipped: {skipped})")
             if inside is not None:
                 metrics["depth_by_rectified_region"] = {
                     **d["regions"], "scores": "depth_scale_aligned" if align else "depth",

@@ -698,8 +698,10 @@ def test_gt_depth_times_that_cannot_be_matched_are_refused_and_one_frame_is_matc
         with pytest.raises(EvaluationError, match="depth_image_rect_ts must be finite and strictly increasing"):
             run(seq, pred, tmp_path / f"out{i}")
     set_gt(ts[:1] - 100.0, depth[:1])  # one frame, 100 s before the windows
-    m = run(seq, pred, tmp_path / "far")
+    with pytest.warns(UserWarning, match="depth_m is not scored: none of its 16 windows has a GT depth frame"):
+        m = run(seq, pred, tmp_path / "far")
     assert "depth" not in m and m["depth_details"]["skipped"] == {"no_gt_depth_or_events": 16}
+    assert "none of its 16 windows" in m["notes"][0]
     first = m["windows"][0]["t0_s"]
     set_gt(np.array([first]), depth[:1])  # one frame at the first window's start: that window alone
     m = run(seq, pred, tmp_path / "near")
