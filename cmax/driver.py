@@ -21,6 +21,11 @@ atomically as a small part file ``RESULT.h5.parts/<k>.npz``; when all are done t
 the parts are removed. An interrupted run keeps its parts; ``resume=True`` reuses them (and an existing
 complete result) after checking that they were made with the same windows and settings.
 
+A solver with a ``warm_chain`` ``L`` > 0 (the egomotion solvers' warm start, ``EgomotionConfig.warm_chain``)
+starts each window from the one before: the windows are solved in chains ``k // L``, each chain's in order in
+one process, and every window but a chain's first is passed window ``k - 1``'s record (read from its part
+file) as ``previous``. The answers then do not depend on ``jobs`` or on where a run was interrupted.
+
 Bad windows never stop a run; they are recorded with zero flow, NaN losses and a status:
 
 * ``zero_duration``: ``t1 <= t0``, or all the window's events share one timestamp;
@@ -229,7 +234,7 @@ def solve_span(t0_s: float, t1_s: float, events_t: np.ndarray) -> tuple[float, f
 
 
 def solve_window(solver: Callable, source: EventSource, window: Window, sensor_size: tuple[int, int],
-                 min_events: int = 1, min_window_events: int = 0) -> WindowRecord:
+                 min_events: int = 1, min_window_events: int = 0, previous: WindowRecord | None = None) -> WindowRecord:
     """Solve one window (or flag it); see the module docstring for the statuses.
 
     With ``min_window_events`` > 0, a window holding fewer events is solved on the
@@ -237,7 +242,8 @@ def solve_window(solver: Callable, source: EventSource, window: Window, sensor_s
     per input, Zhu et al. 2019): the flow in px/s is then estimated over that longer time and
     reported for the window; the record's ``num_events`` counts the events used. A solver with
     ``takes_reference_time`` (the stereo solver, whose depth is that of one time) is then also given the
-    window's own start as ``reference_t0_s``.
+    window's own start as ``reference_t0_s``. A solver with a ``warm_chain`` > 0 is given ``previous``
+    (the previous window's record, or None) as ``previous``.
 
     Raises:
         DriverError: the window's events cannot be read or are invalid for the sensor size.
@@ -276,6 +282,8 @@ def solve_window(solver: Callable, source: EventSource, window: Window, sensor_s
     # start when it is solved on a longer span
     reference = ({"reference_t0_s": float(window.t0_s)}
                  if t0_s != float(window.t0_s) and getattr(solver, "takes_reference_time", False) else {})
+    if getattr(solver, "warm_chain", 0) > 0:
+        reference["previous"] = previous
     try:
         result = solver(events, t0_s, t1_s, tuple(sensor_size), **reference)
         return result_to_record(result, window, sensor_size, n)
@@ -338,9 +346,22 @@ class _Runner:
 
     def __call__(self, k: int) -> tuple[int, str]:
         record = solve_window(self.solver, self.source, self.windows[k], self.sensor_size, self.min_events,
-                              self.min_window_events)
+                              self.min_window_events, self._previous(k))
         _write_part(self.parts, k, record)
         return k, record.status
+
+    def _previous(self, k: int) -> WindowRecord | None:
+        """The warm start's previous record: window ``k - 1``'s part where ``k`` is not the first of its chain
+        (the chains' windows are solved in order, so it is written already, in this run or an earlier one)."""
+        chain = int(getattr(self.solver, "warm_chain", 0))
+        if chain <= 0 or k % chain == 0:
+            return None
+        path = _part_path(self.parts, k - 1)
+        return _read_part(path) if path.exists() else None
+
+    def chain(self, ks: list[int]) -> list[tuple[int, str]]:
+        """Windows ``ks`` of one warm-start chain, in order."""
+        return [self(k) for k in ks]
 
 
 _WORKER_RUNNER: _Runner | None = None
@@ -371,6 +392,10 @@ def _die_with_parent(parent_pid: int) -> None:
 
 def _work(k: int) -> tuple[int, str]:
     return _WORKER_RUNNER(k)
+
+
+def _work_chain(ks: list[int]) -> list[tuple[int, str]]:
+    return _WORKER_RUNNER.chain(ks)
 
 
 def _mp_context():
@@ -621,11 +646,18 @@ def run_windows(solver: Callable, source: EventSource, windows, out: str | os.Pa
         executor = ProcessPoolExecutor(min(jobs, len(todo)), mp_context=_mp_context(),
                                        initializer=_init_worker, initargs=(runner, os.getpid()))
         try:
-            futures = [executor.submit(_work, k) for k in todo]
+            chain = int(getattr(solver, "warm_chain", 0))
+            if chain > 0:  # a warm-start chain's windows in order, in one process (each starts from the one before)
+                chains: dict[int, list[int]] = {}
+                for k in todo:
+                    chains.setdefault(k // chain, []).append(k)
+                futures = [executor.submit(_work_chain, ks) for ks in chains.values()]
+            else:
+                futures = [executor.submit(_work, k) for k in todo]
             with bar() as progress_bar:
                 for future in as_completed(futures):
-                    future.result()
-                    progress_bar.update(1)
+                    done = future.result()
+                    progress_bar.update(len(done) if chain > 0 else 1)
                     interrupts.check()
         except BrokenProcessPool as exc:
             if interrupts.requested():  # the workers died of the Ctrl-C

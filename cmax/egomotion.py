@@ -122,6 +122,13 @@ class EgomotionConfig:
         driving window the flow start also reached the lower objective on 88 % of the windows. On the
         synthetic box scene of ``tests/cmax/test_egomotion.py`` both end near the objective's own
         minimum (~24 deg off there); the flow start costs ~25 % more time (``benchmarks/bench_egomotion.py``).
+    warm_chain: the warm start (0, the default: off). With ``L`` > 0 each window of a sequence is also solved
+        from the previous window's answer (its ``w``, direction and per-patch inverse depth, passed by
+        :mod:`cmax.driver` as ``previous``), on the same depth levels as the cold start, and the lower of
+        the two objectives wins (``warm_start_won`` says which). The windows are solved in chains of ``L``
+        (``k // L``), the first of each cold only: a chain is one process's, so the answers do not depend
+        on ``--jobs`` or on where a run was resumed. It costs about twice the time. Measured in
+        ``benchmarks/README.md`` ("A warm start from the previous window").
     rigid_starts: the best sweep candidates each solved on the first depth level; the lowest objective
         goes on to the finer levels. The sweep tries each direction with the rotation solve's ``w`` and
         with ``w - rho (-d_y, d_x, 0)`` (the rotation that the translation ``d`` at inverse depth ``rho``
@@ -169,6 +176,7 @@ class EgomotionConfig:
     init_patch_size: int = 16
     init_min_events: int = 20
     init_directions: int = 600
+    warm_chain: int = 0
 
     def __post_init__(self) -> None:
         check_field_types(self)
@@ -202,6 +210,8 @@ class EgomotionConfig:
             raise ValueError(f"min_pixels must be >= 0 (0: off), got {self.min_pixels}")
         if self.min_events < 0:
             raise ValueError(f"min_events must be >= 0, got {self.min_events}")
+        if self.warm_chain < 0:
+            raise ValueError(f"warm_chain must be >= 0 (0: off), got {self.warm_chain}")
 
     def to_attrs(self) -> dict:
         """Flat dict of plain values, for HDF5 attributes."""
@@ -645,7 +655,26 @@ class EgomotionSolver(RotationSolver):
         rho = np.where(np.isfinite(rho), rho, np.nanmedian(rho)).reshape(dh, dw)
         return (fit.omega if known is None else known), fit.direction, rho, flow.iterations
 
-    def _solve(self, events: Events, t0_s: float, t1_s: float) -> EgomotionResult:
+    @property
+    def warm_chain(self) -> int:
+        """Windows per warm-start chain (``EgomotionConfig.warm_chain``; 0: off): :mod:`cmax.driver` solves each
+        chain's windows in order in one process, passing each the previous one's record as ``previous``."""
+        return int(self.config.warm_chain)
+
+    def solve(self, events: Events, t0_s: float, t1_s: float, previous=None) -> EgomotionResult:
+        """Rigid motion of the window ``[t0_s, t1_s)`` of ``events`` (already sliced to it); ``previous``: the
+        previous window's result (or record) for the warm start (``EgomotionConfig.warm_chain``; ignored
+        when that is 0)."""
+        with _blas_controller().limit(limits=1, user_api="blas"):
+            return self._solve(events, t0_s, t1_s, previous)
+
+    def __call__(self, events: Events, t0_s: float, t1_s: float, sensor_size=None, previous=None) -> EgomotionResult:
+        """The driver's solver interface (``cmax.driver.run_windows``)."""
+        if sensor_size is not None:
+            self.camera.check_sensor_size(sensor_size)
+        return self.solve(events, t0_s, t1_s, previous)
+
+    def _solve(self, events: Events, t0_s: float, t1_s: float, previous=None) -> EgomotionResult:
         start = time.perf_counter()
         win = self._prepare(events, t0_s, t1_s)
         if isinstance(win, str):
@@ -662,10 +691,19 @@ class EgomotionSolver(RotationSolver):
                 else None)
         if init is not None:
             w0, d0, r0, its = init
-            omega, vel, rho, grid, its2 = self._rigid_levels(win, w0, d0, r0, counter, fixed_rotation=fixed)[:5]
+            omega, vel, rho, grid, its2, objective = self._rigid_levels(win, w0, d0, r0, counter, fixed_rotation=fixed)
         else:
             omega, its = (known, 0) if fixed else self._solve_rotation(win, counter)
-            omega, vel, rho, grid, its2 = self._solve_rigid(win, omega, counter, fixed)[:5]
+            omega, vel, rho, grid, its2, objective = self._solve_rigid(win, omega, counter, fixed)
+        warm = self._warm_start(previous, win) if self.config.warm_chain > 0 else None
+        won = 0
+        if warm is not None:  # the previous window's answer as a second start: the lower objective wins
+            w0, d0, r0 = warm
+            w_w, v_w, rho_w, grid_w, its_w, objective_w = self._rigid_levels(
+                win, known if fixed else w0, d0, r0, counter, fixed_rotation=fixed)
+            its2 += its_w
+            if objective_w < objective:
+                omega, vel, rho, grid, won = w_w, v_w, rho_w, grid_w, 1
         full, xs, ys, _ = self._full_loss(win)
         zero = np.zeros(xs.shape[0])
         before = full(zero, zero)
@@ -684,8 +722,32 @@ class EgomotionSolver(RotationSolver):
         # |v| = 1 per second: the per-window inverse depth rho (|v| = 1 per window) times 1 / duration
         rho_s = dense_rho / win.duration
         flow = self._dense().flow(w_s, vel, rho_s, dtype=np.float32)
+        extras = {}
+        if self.config.warm_chain > 0:  # the next window's warm start (cmax.driver passes it on as ``previous``)
+            extras = {"warm_start_won": np.int64(-1 if warm is None else won),
+                      "warm_motion": np.concatenate([w_s, vel]).astype(np.float64),
+                      "warm_depth_grid": (rho / win.duration).astype(np.float64)}
         return EgomotionResult(float(t0_s), float(t1_s), flow, w_s, vel, rho_s.astype(np.float32), before, after,
-                               its + its2, counter[0], time.perf_counter() - start, status, len(events))
+                               its + its2, counter[0], time.perf_counter() - start, status, len(events),
+                               extras=extras)
+
+    def _warm_start(self, previous, win: _Window):
+        """(w, direction, per-patch inverse depth on the first depth grid), per window units, from the previous
+        window's ``warm_motion`` / ``warm_depth_grid`` (``previous``: its result or result-file record, with
+        ``extras``); None where it has none or they are not a motion (a flagged or still window)."""
+        extras = getattr(previous, "extras", None) or {}
+        motion, depth = extras.get("warm_motion"), extras.get("warm_depth_grid")
+        last = PatchGrid(self.shape, float(self.config.depth_patch_sizes[-1]), "bilinear")
+        if motion is None or depth is None:
+            return None
+        motion, depth = np.asarray(motion, np.float64), np.asarray(depth, np.float64)
+        if (motion.shape != (6,) or depth.shape != last.grid_shape or not np.all(np.isfinite(motion))
+                or not np.all(np.isfinite(depth)) or not np.linalg.norm(motion[3:]) > 0):
+            return None
+        first = PatchGrid(self.shape, float(self.config.depth_patch_sizes[0]), "bilinear")
+        rho = depth if first.grid_shape == last.grid_shape else first.resample_from(last, np.stack([depth, depth]))[0]
+        d = motion[3:] / np.linalg.norm(motion[3:])
+        return motion[:3] * win.duration, d, np.maximum(rho, 0.0) * win.duration
 
     def _solve_rigid(self, win: _Window, omega: np.ndarray, counter, fixed_rotation: bool = False):
         c = self.config
@@ -698,11 +760,11 @@ class EgomotionSolver(RotationSolver):
         best = min(firsts, key=lambda f: f[5])
         its = sum(f[4] for f in firsts)
         if len(c.depth_patch_sizes) == 1:
-            return best[:4] + (its,)
-        w, v, r, g, it, _ = self._rigid_levels(win, best[0], best[1], best[2], counter,
-                                               levels=range(1, len(c.depth_patch_sizes)), prev_grid=best[3],
-                                               fixed_rotation=fixed_rotation)
-        return w, v, r, g, its + it
+            return best[:4] + (its, best[5])
+        w, v, r, g, it, objective = self._rigid_levels(win, best[0], best[1], best[2], counter,
+                                                       levels=range(1, len(c.depth_patch_sizes)), prev_grid=best[3],
+                                                       fixed_rotation=fixed_rotation)
+        return w, v, r, g, its + it, objective
 
 
 def solve_rotation(events: Events, t0_s: float, t1_s: float, camera: PinholeCamera,

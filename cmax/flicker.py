@@ -147,6 +147,11 @@ class FlickerFiltered:
         """As the wrapped solver (``cmax.driver`` passes ``reference_t0_s`` then)."""
         return bool(getattr(self.solver, "takes_reference_time", False))
 
+    @property
+    def warm_chain(self) -> int:
+        """As the wrapped solver (``cmax.driver`` solves its warm-start chains in order then)."""
+        return int(getattr(self.solver, "warm_chain", 0))
+
     def __call__(self, events: Events, t0_s: float, t1_s: float, sensor_size=None, **kwargs):
         kept, mask, _ = remove_flicker(events, self.frequency_hz, self.min_events, self.min_coherence)
         result = self.solver(kept, t0_s, t1_s, sensor_size, **kwargs)

@@ -372,12 +372,17 @@ class StereoEgomotionSolver:
     #: ``cmax.driver`` passes ``reference_t0_s`` (a window's own start when it is solved on a longer span).
     takes_reference_time = True
 
+    @property
+    def warm_chain(self) -> int:
+        """The monocular solver's warm-start chain (``EgomotionConfig.warm_chain``; 0: off)."""
+        return int(getattr(self.mono, "warm_chain", 0))
+
     def __call__(self, events: Events, t0_s: float, t1_s: float, sensor_size=None,
-                 reference_t0_s: float | None = None) -> EgomotionResult:
+                 reference_t0_s: float | None = None, previous=None) -> EgomotionResult:
         """The driver's solver interface (``cmax.driver.run_windows``)."""
         if sensor_size is not None:
             self.left.check_sensor_size(sensor_size)
-        return self.solve(events, t0_s, t1_s, reference_t0_s=reference_t0_s)
+        return self.solve(events, t0_s, t1_s, reference_t0_s=reference_t0_s, previous=previous)
 
     def _patch_of(self, x, y) -> np.ndarray:
         return self._grid.patch_index(x, y)
@@ -412,19 +417,22 @@ class StereoEgomotionSolver:
         return np.where(ok, gamma, 1.0)
 
     def solve(self, events: Events, t0_s: float, t1_s: float, right_events: Events | None = None,
-              reference_t0_s: float | None = None) -> EgomotionResult:
+              reference_t0_s: float | None = None, previous=None) -> EgomotionResult:
         """Metric egomotion and depth of the window ``[t0_s, t1_s)`` (``events`` already sliced to it; the
         right window from ``right_events`` or the right source). The matched depth (``"matching"``; the
         ``"scale"`` method compares the images at the window's middle) is that of the scene at
         ``reference_t0_s`` (default ``t0_s``; in ``[t0_s, t1_s]``): ``cmax.driver`` passes a window's
         own start when it solves the window on a longer span (``--min-window-events``), so that the depth
-        is that of the window's start, where ``cmax evaluate`` scores it."""
+        is that of the window's start, where ``cmax evaluate`` scores it. ``previous``: the previous window's
+        result or record, for the monocular solve's warm start (``EgomotionConfig.warm_chain``; its
+        ``warm_*`` extras are the monocular answer's, kept in this result's extras)."""
         start = time.perf_counter()
         ref = float(t0_s) if reference_t0_s is None else float(reference_t0_s)
         if not float(t0_s) <= ref <= float(t1_s):
             raise ValueError(f"reference_t0_s {reference_t0_s!r} is outside the window [{t0_s!r}, {t1_s!r}]")
         # a window the stereo step flags keeps its monocular depth apart from the file's metric one
-        mono = replace(self.mono.solve(events, t0_s, t1_s), relative_depth_key="relative_inverse_depth")
+        mono = replace(self.mono.solve(events, t0_s, t1_s, previous=previous),
+                       relative_depth_key="relative_inverse_depth")
         static = mono.status == "no_motion" and self.depth_method == "matching" and self.static_depth
         if mono.status != "ok" and not static:
             return mono

@@ -155,6 +155,11 @@ def _add_solve(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rigid-init", choices=RIGID_INITS, default=None,
                    help="start of the 6-DoF solve (egomotion methods): flow (default: a rigid fit to the "
                         "window's patch flow) or sweep (the rotation solve, then a plane sweep)")
+    p.add_argument("--warm-start", type=int, nargs="?", const=16, default=None, metavar="L",
+                   help="egomotion / stereo-egomotion: also solve each window from the previous window's answer "
+                        "and keep the lower objective (about twice the time); windows in chains of L (default "
+                        "16), the first of each cold, so --jobs and --resume give the same answers "
+                        "(EgomotionConfig.warm_chain); default off")
     p.add_argument("--stereo-depth", choices=DEPTH_METHODS, default="matching",
                    help="stereo-egomotion: matching (default: dense disparity by matching the left and right "
                         "motion-compensated event images) or scale (one speed, then a per-patch factor, on the "
@@ -296,6 +301,8 @@ def _egomotion_solver(args, source):
 
         cam = on_canvas(cam)
         config = EgomotionConfig() if args.rigid_init is None else EgomotionConfig(rigid_init=args.rigid_init)
+        if args.warm_start is not None:
+            config = dataclasses.replace(config, warm_chain=int(args.warm_start))
         config = _with_settings(config, args.settings)
         attrs = {"solver": config.to_attrs(), "calibration_file": str(path.resolve())}
         gyro, estimate = _gyro_rotation(args, source, calib, camera_name) if args.gyro else (None, {})
@@ -541,6 +548,12 @@ def _check_solve_args(args) -> None:
         raise CliError("--calib applies to the egomotion methods (--method rotation|egomotion|stereo-egomotion)")
     if args.rigid_init is not None and args.method not in ("egomotion", "stereo-egomotion"):
         raise CliError("--rigid-init applies to --method egomotion|stereo-egomotion")
+    if args.warm_start is not None:
+        if args.method not in ("egomotion", "stereo-egomotion"):
+            raise CliError("--warm-start applies to --method egomotion|stereo-egomotion")
+        if args.warm_start < 2:
+            raise CliError(f"--warm-start L: chains of L >= 2 windows (each chain's first is solved cold), got "
+                           f"{args.warm_start}")
     if args.gyro and args.method not in ("egomotion", "stereo-egomotion"):
         raise CliError("--gyro applies to --method egomotion|stereo-egomotion (the rotation solve would only "
                        "return the gyroscope's rate)")

@@ -3,6 +3,7 @@ resume never redoes or loses a finished window, bad input is refused clearly."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import re
@@ -666,3 +667,54 @@ def test_run_records_writes_resumes_and_checks_its_records(tmp_path):
     with pytest.raises(DriverError, match=r"window 1: the record is for \[0.0, 0.1\)"):
         run_records(lambda k, w: record_of(0, Window(*windows[0])), windows, tmp_path / "w.h5", (3, 4),
                     progress=False)
+
+
+
+@dataclass
+class _ChainResult(FakeResult):
+    chain_sum: float = 0.0  # (number fields of a dataclass result are stored as extra arrays)
+    prev_t0: float = float("nan")
+
+
+class _Chained:
+    """A warm-start solver (``warm_chain``): ``chain_sum`` adds its window's events to the previous window's, and
+    ``prev_t0`` is the previous record's window start (NaN without one): the history the driver passed on."""
+
+    def __init__(self, warm_chain: int, interrupt_at=None):
+        self.warm_chain = warm_chain
+        self.interrupt_at = interrupt_at
+
+    def __call__(self, events, t0_s, t1_s, sensor_size, previous=None):
+        if self.interrupt_at is not None and abs(t0_s - self.interrupt_at) < 1e-12:
+            raise KeyboardInterrupt
+        r = fake_solver(events, t0_s, t1_s, sensor_size)
+        before = 0.0 if previous is None else float(previous.extras["chain_sum"])
+        return _ChainResult(**{f.name: getattr(r, f.name) for f in dataclasses.fields(FakeResult)},
+                            chain_sum=before + len(events),
+                            prev_t0=float("nan") if previous is None else previous.t0_s)
+
+
+@pytest.mark.parametrize("jobs", [1, 2])
+def test_warm_start_chains_pass_the_previous_window_and_do_not_depend_on_jobs_or_resume(tmp_path, jobs):
+    """A solver with ``warm_chain`` L gets window k - 1's record as ``previous``, except at the chains' starts
+    (k % L == 0); serial, parallel and interrupted-then-resumed runs write the same file."""
+    ev = _events()
+    windows = windows_by_time(ev, 0.02)  # 10 windows: chains [0, 3), [3, 6), [6, 9), [9]
+    source = InMemorySource(ev)
+    run_windows(_Chained(3), source, windows, tmp_path / "a.h5", jobs=jobs, progress=False)
+    res = read_result(tmp_path / "a.h5")
+    counts = np.array([np.sum((ev.t >= w.t0_s) & (ev.t < w.t1_s)) for w in windows], np.float64)
+    expected = np.array([counts[(k // 3) * 3:k + 1].sum() for k in range(len(windows))])
+    np.testing.assert_array_equal(res.extras["chain_sum"], expected)
+    for k in range(len(windows)):
+        prev = res.extras["prev_t0"][k]
+        assert np.isnan(prev) if k % 3 == 0 else prev == windows[k - 1].t0_s
+    # interrupted inside the second chain, then resumed (its window 3 read back from its part): the same file
+    out = tmp_path / "b.h5"
+    with pytest.raises(KeyboardInterrupt):
+        run_windows(_Chained(3, interrupt_at=windows[4].t0_s), source, windows, out, progress=False)
+    assert sorted(p.name for p in parts_dir_for(out).glob("*.npz"))[-1] == "0000003.npz"
+    run_windows(_Chained(3), source, windows, out, jobs=jobs, resume=True, progress=False)
+    _assert_same_files(tmp_path / "a.h5", out)
+    run_windows(_Chained(3), source, windows, tmp_path / "c.h5", jobs=3 - jobs, progress=False)
+    _assert_same_files(tmp_path / "a.h5", tmp_path / "c.h5")

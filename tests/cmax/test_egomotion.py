@@ -1,5 +1,7 @@
 """Rotation and rigid egomotion solvers on synthetic windows with known motion and a short simulation."""
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 from scipy.ndimage import map_coordinates
@@ -364,3 +366,59 @@ def test_bad_input():
         EgomotionConfig(max_iter=(1,))
     with pytest.raises(ValueError, match="bfgs_xtol_px must be >= 0"):
         EgomotionConfig(bfgs_xtol_px=-0.01)
+
+
+def test_warm_start_solves_from_the_previous_answer_and_keeps_the_lower_objective():
+    """With ``warm_chain`` > 0 a window is solved twice, cold and from the previous window's ``warm_motion`` /
+    ``warm_depth_grid`` (rad/s, unit direction, per-second inverse depth on the last depth grid, resampled to the
+    first), on the same depth levels; the lower objective wins (``warm_start_won``). A previous result that is
+    no motion (flagged, zero, NaN or of another grid) gives the cold answer alone (-1)."""
+    from cmax.patch_model import PatchGrid
+
+    w_true, v_true = np.array([0.005, 0.01, -0.01]), np.array([0.6, 0.0, 0.8])
+    yy, xx = np.mgrid[0:SHAPE[0], 0:SHAPE[1]]
+    rho = np.where((abs(xx - 120) < 50) & (abs(yy - 90) < 40), 0.12, 0.03)
+    ev = _field_window(rigid_flow_dense(CAM, w_true, v_true, rho), seed=3)
+    cold = EgomotionSolver(CAM, EgomotionConfig()).solve(ev, 0.0, 1.0)
+    solver = EgomotionSolver(CAM, EgomotionConfig(warm_chain=4))
+    first = solver.solve(ev, 0.0, 1.0)
+    # without a previous window: the cold answer, bit for bit, with the warm start's state beside it
+    np.testing.assert_array_equal(first.linear_velocity, cold.linear_velocity)
+    np.testing.assert_array_equal(first.flow_px_per_s, cold.flow_px_per_s)
+    last = PatchGrid(SHAPE, float(solver.config.depth_patch_sizes[-1]), "bilinear")
+    ex = first.extra_arrays()
+    assert ex["warm_start_won"] == -1 and ex["warm_depth_grid"].shape == last.grid_shape
+    np.testing.assert_array_equal(ex["warm_motion"], np.concatenate([first.angular_velocity_rad_per_s,
+                                                                     first.linear_velocity]))
+    assert "warm_start_won" not in cold.extra_arrays()
+    # from a previous window (here: a start near the truth, as a neighbouring window's answer would be)
+    calls = []
+    levels = solver._rigid_levels
+
+    def spy(*a, **k):  # (window, w, direction, inverse depth, counter) -> (w, v, rho, grid, its, objective)
+        calls.append((a, levels(*a, **k)))
+        return calls[-1][1]
+
+    solver._rigid_levels = spy
+    prev = SimpleNamespace(extras={"warm_motion": np.concatenate([w_true * 0.9, 2.0 * v_true]),
+                                   "warm_depth_grid": np.full(last.grid_shape, 0.05)})
+    r = solver.solve(ev, 0.0, 2.0, previous=prev)  # a window twice as long: the start's per-window values double
+    (cold_args, cold_out), (warm_args, warm_out) = calls
+    np.testing.assert_allclose(warm_args[1], 2.0 * 0.9 * w_true)
+    np.testing.assert_allclose(warm_args[2], v_true)  # the unit direction
+    np.testing.assert_allclose(warm_args[3], 0.1)  # 0.05 / s over 2 s, on the first (64 px) grid
+    assert warm_args[3].shape == PatchGrid(SHAPE, 64.0, "bilinear").grid_shape
+    won = int(warm_out[5] < cold_out[5])
+    assert r.extra_arrays()["warm_start_won"] == won
+    np.testing.assert_array_equal(r.linear_velocity, (warm_out if won else cold_out)[1])
+    # unusable previous windows: the cold answer only
+    solver._rigid_levels = levels
+    again = solver.solve(ev, 0.0, 2.0)
+    for bad in ({}, {"warm_motion": np.zeros(6), "warm_depth_grid": np.zeros(last.grid_shape)},
+                {"warm_motion": np.full(6, np.nan), "warm_depth_grid": np.zeros(last.grid_shape)},
+                {"warm_motion": np.ones(6), "warm_depth_grid": np.zeros((2, 2))}):
+        r = solver.solve(ev, 0.0, 2.0, previous=SimpleNamespace(extras=bad))
+        assert r.extra_arrays()["warm_start_won"] == -1
+        np.testing.assert_array_equal(r.linear_velocity, again.linear_velocity)
+    with pytest.raises(ValueError, match="warm_chain must be >= 0"):
+        EgomotionConfig(warm_chain=-1)

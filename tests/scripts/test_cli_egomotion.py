@@ -647,3 +647,29 @@ def test_gyro_rotation_turns_the_imu_into_the_rectified_camera(sim):
             np.testing.assert_allclose(gyro.rotation, expected, atol=1e-12)
             assert gyro.time_shift_s == 0.004
             np.testing.assert_allclose(gyro.bias, [0.01, -0.02, 0.03])
+
+
+def test_warm_start_chains_give_the_same_file_on_any_number_of_jobs(sim, tmp_path, capsys):
+    """``--warm-start L``: each window also solved from the previous one's answer (chains of L windows, the
+    first of each cold: ``warm_start_won`` -1 there, 0 / 1 after); recorded in the solver's settings; the same
+    file with --jobs 1 and 2."""
+    files = {}
+    for jobs in (1, 2):
+        files[jobs] = tmp_path / f"warm{jobs}.h5"
+        rc, _, err = cli(capsys, "solve", sim["data"], "--out", files[jobs], "--method", "egomotion", "--calib",
+                         sim["camchain"], "--no-progress", "--frame-step", 2, "--warm-start", 2, "--jobs", jobs)
+        assert rc == 0, err
+    a, b = read_result(files[1]), read_result(files[2])
+    assert a.attrs["solver"]["warm_chain"] == 2 and len(a) >= 4
+    np.testing.assert_array_equal(a.flow_px_per_s, b.flow_px_per_s)
+    for name in a.extras:
+        np.testing.assert_array_equal(a.extras[name], b.extras[name], err_msg=name)
+    won = a.extras["warm_start_won"]
+    ok = np.array(a.status) == "ok"
+    assert np.all(won[0::2] == -1)
+    assert np.all(np.isin(won[1::2][ok[0::2][: len(won[1::2])] & ok[1::2]], (0, 1)))  # after an ok window
+    for argv, msg in ((["--method", "rotation", "--warm-start", 2], "--warm-start applies to --method egomotion"),
+                      (["--method", "egomotion", "--warm-start", 1], "chains of L >= 2 windows")):
+        rc, _, err = cli(capsys, "solve", sim["data"], "--out", tmp_path / "bad.h5", "--calib", sim["camchain"],
+                         "--no-progress", *argv)
+        assert rc == 2 and msg in err, err
