@@ -616,6 +616,9 @@ def _open_input(args):
             for flag, value in (("--dt", args.dt), ("--frame-step", args.frame_step)):
                 if value is not None:
                     raise CliError(f"{flag} applies to frame windows, not to --window-events")
+            if args.window_events < 2:  # (a window spans its first to its last event's time)
+                raise CliError(f"--window-events on an MVSEC file must be >= 2 (a window runs from its first to "
+                               f"its last event's time), got {args.window_events}")
             windows = data.count_windows(args.window_events)
             attrs = {"input_format": "mvsec", "camera": camera, "windowing": "events",
                      "window_events": int(args.window_events)}

@@ -318,6 +318,7 @@ def _float32_times(tmp_path):
         (lambda p: _npz(p), ["--window-ms", "-5"], "--window-ms must be a positive number"),
         (lambda p: _npz(p), ["--window-ms", "nan"], "--window-ms must be a positive number"),
         (lambda p: _npz(p), ["--window-events", "0"], "--window-events must be >= 1"),
+        (lambda p: _mvsec(p)[0], ["--window-events", "1"], "--window-events on an MVSEC file must be >= 2"),
         (lambda p: _npz(p), ["--jobs", "0"], "--jobs must be >= 1"),
         (lambda p: _npz(p), ["--dt", "4"], "--dt applies to MVSEC"),
         (lambda p: _npz(p, sensor_size=False), ["--sensor-size", "20", "20"], "outside the sensor 20x20"),
