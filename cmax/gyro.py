@@ -183,7 +183,8 @@ def still_start(gyro, ts, block_s: float = 0.05, min_s: float = 0.2) -> float:
     block's (``s0``: the norm of its per-axis standard deviations, ``n0`` its samples: four standard errors
     of the noise). A still camera's rate is its bias, constant; a moving one's drifts (on the simulator's
     flights by 0.02 rad/s per 50 ms block, against 0.002 for the still ones with the MPU-6000 family's datasheet noise).
-    0.0 when under ``min_s`` (no still start), or with fewer than two samples per block. A heuristic for
+    0.0 when under ``min_s`` (no still start), or with fewer than two samples per block, or for samples holding
+    NaN/inf or times that do not increase (which ``cmax solve --gyro`` refuses). A heuristic for
     choosing ``cmax solve --gyro-bias still``'s span (``cmax info`` prints it): a vibration or a slow drift
     can fool it. ``gyro``: (K, 3) rates or (K, 6) IMU rows; ``ts``: (K,) increasing seconds."""
     g = np.asarray(gyro, dtype=np.float64)
@@ -191,15 +192,20 @@ def still_start(gyro, ts, block_s: float = 0.05, min_s: float = 0.2) -> float:
     t = np.asarray(ts, dtype=np.float64).ravel()
     if g is None or t.size != g.shape[0] or t.size < 4 or not block_s > 0:
         return 0.0
+    if not (np.all(np.isfinite(t)) and np.all(np.isfinite(g)) and np.all(np.diff(t) > 0)):
+        return 0.0
     block = np.floor((t - t[0]) / block_s).astype(np.int64)  # (non-decreasing: the samples' times increase)
-    edges = np.searchsorted(block, np.arange(int(block[-1]) + 2))  # block b holds samples edges[b]:edges[b + 1]
+    # a still block holds two samples or more, so at most K / 2 blocks are looked at (not every block of a
+    # long gap in the samples' times)
+    blocks = min(int(block[-1]) + 1, t.size // 2 + 1)
+    edges = np.searchsorted(block, np.arange(blocks + 1))  # block b holds samples edges[b]:edges[b + 1]
     first = g[edges[0]:edges[1]]
     if first.shape[0] < 2:
         return 0.0
     ref = first.mean(axis=0)
     tol = max(0.002, 4.0 * float(np.linalg.norm(first.std(axis=0))) / np.sqrt(first.shape[0]))
     still = 0
-    for b in range(int(block[-1]) + 1):
+    for b in range(blocks):
         rows = g[edges[b]:edges[b + 1]]
         if rows.shape[0] < 2 or np.linalg.norm(rows.mean(axis=0) - ref) > tol:
             break

@@ -254,3 +254,26 @@ def test_still_start_finds_a_still_span_and_no_other():
     short = np.stack([0.5 * np.maximum(rel - 0.1, 0.0), np.zeros_like(rel), np.zeros_like(rel)], axis=1)
     assert still_start(short + bias, ts) == 0.0
     assert still_start(bias + noise[:5], ts[:5] * 100) == 0.0
+
+
+def test_still_start_of_bad_samples_is_none():
+    """IMU samples ``cmax solve --gyro`` refuses (NaN/inf, times that do not increase) have no still start (they
+    made ``cmax info`` fail with an IndexError), and a long gap in the times does not make a block per 50 ms of
+    it (a time of 1e12 s asked for 146 TiB)."""
+    ts = 100.0 + np.arange(400) / 1000.0
+    still = np.tile([0.02, -0.01, 0.015], (ts.size, 1))
+    assert still_start(still, ts) == pytest.approx(0.399)
+    for k in (0, 200, -1):
+        bad = ts.copy()
+        bad[k] = np.nan
+        assert still_start(still, bad) == 0.0
+        rates = still.copy()
+        rates[k, 1] = np.inf
+        assert still_start(rates, ts) == 0.0
+    assert still_start(still, ts[::-1]) == 0.0
+    dup = ts.copy()
+    dup[11] = dup[10]
+    assert still_start(still, dup) == 0.0
+    gap = ts.copy()
+    gap[-1] = 1e12
+    assert still_start(still, gap) == pytest.approx(0.4)  # its eight blocks before the gap

@@ -121,6 +121,22 @@ def test_an_imu_that_starts_still(tmp_path, capsys):
     assert f"  gyroscope_noise_density: {float(np.deg2rad(0.005))!r}" in out and "  update_rate: 1000.0" in out
 
 
+def test_an_imu_with_bad_samples(tmp_path, capsys):
+    """An IMU whose times hold NaN, go back or jump far is described (no still start: ``cmax solve --gyro``
+    refuses such samples), not an IndexError or MemoryError."""
+    rng = np.random.default_rng(0)
+    ts = 10.0 + np.arange(300) / 1000.0
+    for name, bad in (("nan", np.append(ts[:-1], np.nan)), ("back", ts[::-1]), ("gap", np.append(ts[:-1], 1e12))):
+        with h5py.File(tmp_path / f"{name}_data.hdf5", "w") as f:
+            f["davis/left/events"] = np.array([[1.0, 1.0, 10.0, 1.0], [2.0, 2.0, 10.2, -1.0]])
+            f["davis/left/imu"] = rng.normal(0.0, 1e-3, (ts.size, 6))
+            f["davis/left/imu_ts"] = bad
+        rc, out, err = cli(capsys, "--json", tmp_path / f"{name}_data.hdf5")
+        assert rc == 0 and "Traceback" not in err, err
+        assert json.loads(out)["cameras"]["left"]["imu_samples"] == ts.size
+        assert json.loads(out)["cameras"]["left"]["imu_still_start_s"] == (0.0 if name != "gap" else 0.3)
+
+
 def test_paths_it_does_not_know(files, tmp_path, capsys):
     rc, out, err = cli(capsys, tmp_path / "missing.h5", files["gt"])
     assert rc == 2 and "missing.h5: no such file or folder" in err
