@@ -59,6 +59,14 @@ def _events_npz(path: Path) -> dict:
     return out
 
 
+def _shaped(path: Path, ds: h5py.Dataset, ndim: int, layout: str) -> h5py.Dataset:
+    """``ds`` where it has ``ndim`` dimensions, else an :class:`InfoError` naming the file, the key and its
+    shape (a damaged or foreign file: not an IndexError)."""
+    if ds.ndim != ndim:
+        raise InfoError(f"{path}: {ds.name.lstrip('/')}: must have shape {layout}, got {ds.shape}")
+    return ds
+
+
 def _mvsec_data(path: Path, f: h5py.File) -> dict:
     cams = {}
     for cam in ("left", "right"):
@@ -66,13 +74,16 @@ def _mvsec_data(path: Path, f: h5py.File) -> dict:
         if not isinstance(group, h5py.Group) or not isinstance(group.get("events"), h5py.Dataset):
             continue
         ev = group["events"]
+        if ev.ndim != 2 or ev.shape[1] != 4:
+            raise InfoError(f"{path}: davis/{cam}/events: must have shape (N, 4) [x, y, t, p], got {ev.shape}")
         entry = {"events": int(ev.shape[0])}
         if ev.shape[0]:
             entry.update(first_s=float(ev[0, 2]), last_s=float(ev[-1, 2]))
         if isinstance(group.get("image_raw"), h5py.Dataset):
-            entry["sensor_size"] = [int(v) for v in group["image_raw"].shape[1:3]]
+            img = _shaped(path, group["image_raw"], 3, "(M, H, W)")
+            entry["sensor_size"] = [int(v) for v in img.shape[1:3]]
         if isinstance(group.get("image_raw_ts"), h5py.Dataset):
-            entry["grayscale_frames"] = int(group["image_raw_ts"].shape[0])
+            entry["grayscale_frames"] = int(_shaped(path, group["image_raw_ts"], 1, "(M,)").shape[0])
         entry["imu"] = isinstance(group.get("imu"), h5py.Dataset)
         if entry["imu"] and isinstance(group.get("imu_ts"), h5py.Dataset):
             entry.update(_imu(group["imu"][()], group["imu_ts"][()]))
@@ -107,7 +118,7 @@ def _mvsec_gt(path: Path, f: h5py.File) -> dict:
         if isinstance(group.get(key), h5py.Dataset):
             entry = {"shape": [int(v) for v in group[key].shape]}
             if isinstance(group.get(ts_key), h5py.Dataset):
-                entry.update(_span(group[ts_key][...]))
+                entry.update(_span(_shaped(path, group[ts_key], 1, "(M,)")[...]))
             keys[key] = entry
     return {"kind": "mvsec_gt", "keys": keys}
 

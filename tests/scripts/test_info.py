@@ -137,6 +137,27 @@ def test_an_imu_with_bad_samples(tmp_path, capsys):
         assert json.loads(out)["cameras"]["left"]["imu_still_start_s"] == (0.0 if name != "gap" else 0.3)
 
 
+@pytest.mark.parametrize(("key", "value", "message"), [
+    ("davis/left/events", np.arange(8.0), "davis/left/events: must have shape (N, 4) [x, y, t, p], got (8,)"),
+    ("davis/left/events", np.zeros((2, 3)), "davis/left/events: must have shape (N, 4) [x, y, t, p], got (2, 3)"),
+    ("davis/left/image_raw", np.zeros((2, 3), np.uint8), "davis/left/image_raw: must have shape (M, H, W), got (2, 3)"),
+    ("davis/left/image_raw_ts", 1.0, "davis/left/image_raw_ts: must have shape (M,), got ()"),
+    ("davis/left/pose_ts", 1.0, "davis/left/pose_ts: must have shape (M,), got ()"),
+])
+def test_mvsec_files_of_another_shape(tmp_path, capsys, key, value, message):
+    """A data or ground-truth file whose datasets have another shape is an error naming the file, the key and
+    the shape (it was an IndexError, or an error naming neither)."""
+    path = tmp_path / "odd_data.hdf5"
+    with h5py.File(path, "w") as f:
+        if key == "davis/left/pose_ts":
+            f["davis/left/pose"] = np.zeros((3, 4, 4))
+        elif key != "davis/left/events":
+            f["davis/left/events"] = np.array([[1.0, 1.0, 10.0, 1.0], [2.0, 2.0, 10.2, -1.0]])
+        f[key] = value
+    rc, out, err = cli(capsys, path)
+    assert rc == 2 and out == "" and err == f"cmax: error: {path}: {message}\n", err
+
+
 def test_paths_it_does_not_know(files, tmp_path, capsys):
     rc, out, err = cli(capsys, tmp_path / "missing.h5", files["gt"])
     assert rc == 2 and "missing.h5: no such file or folder" in err
