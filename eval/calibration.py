@@ -770,7 +770,11 @@ def _camchain_mapping(yaml_path, cams) -> tuple[Path, dict]:
     path = Path(yaml_path)
     if not path.is_file():
         raise CalibrationError(f"{path}: camchain file not found")
-    data = parse_simple_yaml(path.read_text(), str(path))
+    try:
+        text = path.read_text()
+    except UnicodeDecodeError as exc:
+        raise CalibrationError(f"{path}: not a text (YAML) file ({exc})") from exc
+    data = parse_simple_yaml(text, str(path))
     if not isinstance(data, dict):
         raise CalibrationError(f"{path}: top level is not a mapping")
     for cam in cams:

@@ -248,6 +248,14 @@ def test_camchain_errors(tmp_path, edit, message):
         read_camchain(path)
 
 
+def test_a_binary_camchain_is_a_calibration_error(tmp_path):
+    path = tmp_path / "camchain-bin.yaml"
+    path.write_bytes(b"\xff\xfe\x00 not yaml")
+    for read in (read_camchain, read_camera):
+        with pytest.raises(CalibrationError, match=f"{path}: not a text \\(YAML\\) file"):
+            read(path)
+
+
 def test_yaml_subset_parser():
     data = parse_simple_yaml("a: 1\nb:\n  c: [1, [2, 3]]\n  d: 'x: y'\n  e: -1.5e-3\n  f: true\n  g:\n"
                              "  h:\n  - 1\n  - two\n")

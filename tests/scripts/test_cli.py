@@ -343,6 +343,20 @@ def test_bad_input_one_line_status_2(tmp_path, capsys, make, extra, message):
     assert "Traceback" not in err and not (tmp_path / "out.h5").exists()
 
 
+def test_a_calibration_that_is_not_text_is_a_one_line_error(tmp_path, capsys):
+    """A binary file given as --calib (cmax solve) or to cmax info names the file (it was a UnicodeDecodeError
+    traceback in cmax solve, and a message without the file in cmax info)."""
+    src, _ = _mvsec(tmp_path)
+    calib = tmp_path / "camchain-bin.yaml"
+    calib.write_bytes(b"\xff\xfe\x00 not yaml")
+    rc, _, err = _run(capsys, src, "--out", tmp_path / "r.h5", "--method", "rotation", "--calib", calib)
+    assert rc == 2 and err.startswith("cmax: error: --calib: ") and f"{calib}: not a text (YAML) file" in err, err
+    assert "Traceback" not in err and not (tmp_path / "r.h5").exists()
+    rc = main(["info", str(calib)])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.startswith(f"cmax: error: {calib}: not a text (YAML) file"), err
+
+
 def test_output_that_is_a_folder_is_refused_before_anything_is_written(tmp_path, capsys):
     src = _npz(tmp_path)
     folder = tmp_path / "out"
