@@ -383,11 +383,23 @@ def _gyro_rotation(args, source, calib, camera_name: str):
                            "rotation) in the calibration")
         R = np.asarray(calib.rectification_matrix, dtype=np.float64) @ R
     shift = calib.extras.get("timeshift_cam_imu", 0.0)
+    try:
+        shift = float(shift)
+    except (TypeError, ValueError):
+        shift = math.nan
+    if not math.isfinite(shift):
+        raise CliError(f"--calib: {key}.timeshift_cam_imu must be a finite number of seconds, got "
+                       f"{calib.extras.get('timeshift_cam_imu')!r}")
+    try:  # the calibration's rotation on its own, so that its error names the calibration, not the IMU's file
+        GyroRotation(np.zeros((2, 3)), [0.0, 1.0], rotation=R)
+    except GyroError as exc:
+        raise CliError(f"--calib: {key}.T_cam_imu" + (" (with the rectification_matrix)" if args.rectify else "")
+                       + f" is no rotation: {exc}") from exc
     still = isinstance(args.gyro_bias, list) and args.gyro_bias[:1] == ["still"]
     # auto: estimated once the solver is made; still: from the samples, below
     bias = None if args.gyro_bias == ["auto"] or still else args.gyro_bias
     try:
-        gyro = GyroRotation(imu[0], imu[1], rotation=R, bias=bias, time_shift_s=float(shift))
+        gyro = GyroRotation(imu[0], imu[1], rotation=R, bias=bias, time_shift_s=shift)
         if still:
             t0, t1 = args.gyro_bias[1:]
             bias, spread, n = gyro.still_bias(t0, t1)

@@ -647,3 +647,30 @@ def test_gyro_rotation_turns_the_imu_into_the_rectified_camera(sim):
             np.testing.assert_allclose(gyro.rotation, expected, atol=1e-12)
             assert gyro.time_shift_s == 0.004
             np.testing.assert_allclose(gyro.bias, [0.01, -0.02, 0.03])
+
+
+
+def test_gyro_errors_of_the_calibration_name_its_keys(sim):
+    """A ``T_cam_imu`` that is no rotation or a ``timeshift_cam_imu`` that is no finite number is an error of
+    the calibration naming the key (it named the MVSEC file, as if its IMU samples were wrong)."""
+    import argparse
+    import dataclasses
+
+    from cmax.mvsec import MvsecData
+    from eval.calibration import find_camchain, read_camera
+    from scripts.cli import CliError, _gyro_rotation
+
+    calib = read_camera(find_camchain(sim["calib_dir"]), "cam0")
+    args = argparse.Namespace(events=sim["data"], rectify=False, gyro_bias=None)
+    cases = (({"T_cam_imu": (2 * np.eye(4)).tolist()},
+              "--calib: cam0.T_cam_imu is no rotation: rotation: expected a (3, 3) rotation matrix"),
+             ({"timeshift_cam_imu": "abc"}, "--calib: cam0.timeshift_cam_imu must be a finite number of seconds, "
+                                            "got 'abc'"),
+             ({"timeshift_cam_imu": [1, 2]}, "cam0.timeshift_cam_imu must be a finite number of seconds, got [1, 2]"),
+             ({"timeshift_cam_imu": float("nan")}, "cam0.timeshift_cam_imu must be a finite number of seconds"))
+    with MvsecData(sim["data"]) as source:
+        for extras, message in cases:
+            bad = dataclasses.replace(calib, extras={**calib.extras, **extras})
+            with pytest.raises(CliError) as info:
+                _gyro_rotation(args, source, bad, "left")
+            assert message in str(info.value) and str(sim["data"]) not in str(info.value), info.value
