@@ -63,7 +63,8 @@ class GyroRotation:
             raise GyroError(f"gyro / ts: {int(np.sum(~finite))} of {t.size} samples hold NaN/inf")
         if not np.all(np.diff(t) > 0):
             i = int(np.argmax(~(np.diff(t) > 0)))
-            raise GyroError(f"ts: times must increase strictly (ts[{i}] = {t[i]!r}, ts[{i + 1}] = {t[i + 1]!r})")
+            raise GyroError(f"ts: times must increase strictly (ts[{i}] = {float(t[i])!r}, ts[{i + 1}] = "
+                            f"{float(t[i + 1])!r})")
         R = np.eye(3) if rotation is None else np.asarray(rotation, dtype=np.float64)
         if R.shape != (3, 3) or not np.all(np.isfinite(R)) or not np.allclose(R.T @ R, np.eye(3), atol=1e-6) \
                 or not np.linalg.det(R) > 0:

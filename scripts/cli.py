@@ -405,7 +405,7 @@ def _gyro_rotation(args, source, calib, camera_name: str):
             bias, spread, n = gyro.still_bias(t0, t1)
             gyro = gyro.with_bias(bias)
     except (GyroError, TypeError, ValueError) as exc:
-        raise CliError(f"--gyro: {source.path}: {exc}") from exc
+        raise CliError(f"--gyro: {source.path}: davis/{camera_name}/imu, imu_ts: {exc}") from exc
     if still:
         print(f"cmax: note: --gyro-bias still: {np.array2string(bias, precision=5)} rad/s (IMU frame), the mean of "
               f"{n} gyro samples over {t0:g}-{t1:g} s (their spread {spread:.4f} rad/s: a camera that moved there "

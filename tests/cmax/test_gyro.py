@@ -64,7 +64,7 @@ def test_bad_samples_and_settings():
     bad[2, 1] = np.nan
     with pytest.raises(GyroError, match="1 of 5 samples hold NaN/inf"):
         GyroRotation(bad, ts)
-    with pytest.raises(GyroError, match=r"increase strictly \(ts\[1\]"):
+    with pytest.raises(GyroError, match=r"increase strictly \(ts\[1\] = 0.5, ts\[2\] = 0.5\)$"):
         GyroRotation(ok, [0.0, 0.5, 0.5, 0.7, 1.0])
     with pytest.raises(GyroError, match="rotation: expected a"):
         GyroRotation(ok, ts, rotation=2 * np.eye(3))

@@ -674,3 +674,21 @@ def test_gyro_errors_of_the_calibration_name_its_keys(sim):
             with pytest.raises(CliError) as info:
                 _gyro_rotation(args, source, bad, "left")
             assert message in str(info.value) and str(sim["data"]) not in str(info.value), info.value
+
+
+def test_gyro_errors_of_the_imu_name_the_file_and_its_keys(sim, tmp_path, capsys):
+    """IMU samples ``--gyro`` cannot use are an error naming the file and the IMU's keys, with plain numbers
+    (the times were printed as ``np.float64(...)``), before any window is solved."""
+    def duplicate(f):
+        ts = f["davis/left/imu_ts"][:]
+        ts[11] = ts[10]
+        del f["davis/left/imu_ts"]
+        f["davis/left/imu_ts"] = ts
+
+    data = _copy_with(sim["data"], tmp_path / "dup_data.hdf5", duplicate)
+    out = tmp_path / "r.h5"
+    rc, _, err = cli(capsys, "solve", data, "--out", out, "--calib", sim["calib_dir"], "--no-progress", "--method",
+                     "egomotion", "--gyro")
+    assert rc == 2 and f"cmax: error: --gyro: {data}: davis/left/imu, imu_ts: ts: times must increase strictly " \
+                       "(ts[10] = " in err and "np.float64" not in err, err
+    assert not out.exists() and not (tmp_path / "r.h5.parts").exists()
