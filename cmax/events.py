@@ -13,6 +13,7 @@ time relies on it.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -358,11 +359,35 @@ def load_npz(path: str | Path, sensor_size: tuple[int, int] | None = None, *,
         raise
     except Exception as exc:  # zipfile.BadZipFile, EOFError, ValueError, ...
         raise EventsError(f"{path}: cannot read as .npz ({type(exc).__name__}: {exc})") from exc
+    _check_time_resolution(path, arrays["t"], time_unit)
     try:
         return from_arrays(arrays["x"], arrays["y"], arrays["t"], arrays["p"], sensor_size,
                            time_unit=time_unit)
     except EventsError as exc:
         raise EventsError(f"{path}: {exc}") from exc
+
+
+def _check_time_resolution(path: Path, t: np.ndarray, time_unit: str | None) -> None:
+    """The rule :class:`cmax.mvsec.MvsecData` holds its files to, for an ``.npz``'s floating-point ``t`` narrower
+    than float64: an :class:`EventsError` where its values are over a millisecond apart at its largest time (an
+    absolute clock in float32 seconds: 128 s apart at 1.5e9 s, every event in one window of no duration), a
+    warning above a microsecond."""
+    if not (t.dtype.kind == "f" and t.dtype.itemsize < 8 and t.size):
+        return
+    scale = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}.get("s" if time_unit is None else time_unit)
+    ends = np.abs(np.array([t.min(), t.max()], dtype=np.float64))
+    ends = ends[np.isfinite(ends)]
+    if scale is None or not ends.size:  # (an unknown unit, NaN times: from_arrays names them)
+        return
+    t_max = float(ends.max())
+    step = float(np.spacing(t.dtype.type(t_max))) * scale
+    what = (f"t: times stored as {t.dtype} are {step:.3g} s apart at t = {t_max:.6g}"
+            f"{'' if time_unit in (None, 's') else ' ' + time_unit}; store them as float64 seconds or integer "
+            "microseconds")
+    if step > 1e-3:
+        raise EventsError(f"{path}: {what} (the windows' event timing is lost)")
+    if step > 1e-6:
+        warnings.warn(f"{path}: {what} for microsecond timing", stacklevel=3)
 
 
 def _npz_sensor_size(path: Path, what: str, value: np.ndarray) -> tuple[int, int]:

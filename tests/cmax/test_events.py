@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -353,6 +354,27 @@ def test_npz_bad_data_names_the_file(tmp_path):
     np.savez(path, t=np.array([3, 1, 2]), x=np.zeros(3), y=np.zeros(3), p=np.ones(3))
     with pytest.raises(EventsError, match=r"unsorted\.npz: timestamps are not sorted"):
         E.load_npz(path)
+
+
+def test_npz_narrow_float_times(tmp_path):
+    """Float32 seconds of an absolute clock are refused as MVSEC files' are (they had collapsed silently into
+    one window of no duration), float32 seconds of a short relative clock warn, float64 ones are fine."""
+    path = tmp_path / "f32.npz"
+    t = 1.5e9 + np.linspace(0.0, 0.09, 5)
+    np.savez(path, t=t.astype(np.float32), x=np.zeros(5), y=np.zeros(5), p=np.ones(5))
+    with pytest.raises(EventsError, match=rf"^{re.escape(str(path))}: t: times stored as float32 are 128 s apart "
+                                          r"at t = 1\.5e\+09; store them as float64 seconds or integer microseconds "
+                                          r"\(the windows' event timing is lost\)$"):
+        E.load_npz(path)
+    np.savez(path, t=(t - 1.5e9 + 100.0).astype(np.float32), x=np.zeros(5), y=np.zeros(5), p=np.ones(5))
+    with pytest.warns(UserWarning, match="times stored as float32 are 7.63e-06 s apart at t = 100.09"):
+        assert len(E.load_npz(path)) == 5
+    np.savez(path, t=np.linspace(0.0, 0.09, 5).astype(np.float32), x=np.zeros(5), y=np.zeros(5), p=np.ones(5))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert len(E.load_npz(path)) == 5
+        np.savez(path, t=t, x=np.zeros(5), y=np.zeros(5), p=np.ones(5))
+        assert len(E.load_npz(path)) == 5
 
 
 def test_npz_truncated_and_corrupt(tmp_path):

@@ -305,6 +305,13 @@ def _float32_times(tmp_path):
     return path
 
 
+def _float32_npz(tmp_path):
+    x, y, t, p = _moving_events()
+    path = tmp_path / "f32.npz"
+    np.savez(path, t=(t + 1.5e9).astype(np.float32), x=x, y=y, p=p, sensor_size=np.array([H, W]))
+    return path
+
+
 @pytest.mark.parametrize(
     ("make", "extra", "message"),
     [
@@ -312,6 +319,8 @@ def _float32_times(tmp_path):
                                                           "no window of dt = 4 frames"),
         (_float32_times, [], "times stored as float32 are 128 s apart at t = 1.5e+09 s; store the events as "
                              "float64 (the windows' event timing is lost)"),
+        (_float32_npz, [], "f32.npz: t: times stored as float32 are 128 s apart at t = 1.5e+09; store them as "
+                           "float64 seconds or integer microseconds (the windows' event timing is lost)"),
         (lambda p: _npz(p), ["--patch-size", "1000"], "--patch-size 1000 is larger than the 48 x 64 sensor"),
         (lambda p: p / "events.txt", [], "EVENTS must be an MVSEC"),
         (lambda p: _npz(p), ["--window-ms", "0"], "--window-ms must be a positive number"),
