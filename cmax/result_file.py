@@ -384,12 +384,27 @@ def read_result(path: str | os.PathLike, load_flow: bool = True, extras=None) ->
                 if ds.shape != (k,):
                     raise ResultFileError(f"{path}: {name} has shape {ds.shape}, expected ({k},) "
                                           f"(inconsistent number of windows)")
-                cols[name] = np.asarray(ds[()], dtype=dtype)
+                try:
+                    cols[name] = np.asarray(ds[()], dtype=dtype)
+                except (TypeError, ValueError) as exc:
+                    raise ResultFileError(f"{path}: {name} must hold {np.dtype(dtype)} numbers, got {ds.dtype} "
+                                          f"({exc})") from exc
             if f["status"].shape != (k,):
                 raise ResultFileError(f"{path}: status has shape {f['status'].shape}, expected ({k},)")
+            if h5py.check_string_dtype(f["status"].dtype) is None:
+                raise ResultFileError(f"{path}: status must hold strings (variable-length bytes), got "
+                                      f"{f['status'].dtype}")
             status = tuple(str(s) for s in f["status"].asstr()[()]) if k else ()
-            attrs = json.loads(f.attrs["attrs_json"]) if "attrs_json" in f.attrs else {
-                key: (v.tolist() if isinstance(v, np.ndarray) else v) for key, v in f.attrs.items()}
+            if "attrs_json" in f.attrs:
+                try:
+                    attrs = json.loads(f.attrs["attrs_json"])
+                except (TypeError, ValueError) as exc:
+                    raise ResultFileError(f"{path}: attribute attrs_json is not JSON ({exc})") from exc
+                if not isinstance(attrs, dict):
+                    raise ResultFileError(f"{path}: attribute attrs_json must be a JSON object, got a JSON "
+                                          f"{type(attrs).__name__}")
+            else:
+                attrs = {key: (v.tolist() if isinstance(v, np.ndarray) else v) for key, v in f.attrs.items()}
             wanted = None if extras is None else set(extras)
             extras = {}
             for name, obj in f.items():

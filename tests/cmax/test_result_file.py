@@ -263,6 +263,27 @@ def test_inconsistent_number_of_windows_is_named(tmp_path):
         read_result(path2)
 
 
+@pytest.mark.parametrize(("edit", "message"), [
+    (lambda f: f.attrs.__setitem__("attrs_json", "{bad"), "attribute attrs_json is not JSON (Expecting property"),
+    (lambda f: f.attrs.__setitem__("attrs_json", "[1, 2]"),
+     "attribute attrs_json must be a JSON object, got a JSON list"),
+    (lambda f: (f.__delitem__("status"), f.create_dataset("status", data=np.arange(K))),
+     "status must hold strings (variable-length bytes), got int64"),
+    (lambda f: (f.__delitem__("seconds"), f.create_dataset("seconds", data=np.array([b"x"] * K))),
+     "seconds must hold float64 numbers, got |S1"),
+])
+def test_damaged_columns_and_settings_are_named(tmp_path, edit, message):
+    """A result file whose settings or columns are damaged is a ResultFileError naming the file and the key (a
+    JSONDecodeError without the file, or an AttributeError / TypeError traceback in cmax info and cmax solve
+    --resume before)."""
+    path = write_result(tmp_path / "r.h5", _result())
+    with h5py.File(path, "a") as f:
+        edit(f)
+    with pytest.raises(ResultFileError) as info:
+        read_result(path)
+    assert str(info.value).startswith(f"{path}: {message}"), info.value
+
+
 def test_truncated_and_missing_files(tmp_path):
     path = write_result(tmp_path / "r.h5", _result())
     data = path.read_bytes()

@@ -366,6 +366,25 @@ def test_a_calibration_that_is_not_text_is_a_one_line_error(tmp_path, capsys):
     assert rc == 2 and err.startswith(f"cmax: error: {calib}: not a text (YAML) file"), err
 
 
+def test_resume_onto_a_damaged_result_is_a_one_line_error(tmp_path, capsys):
+    """--resume onto a result whose settings (attrs_json) or status are damaged names the file and the key and
+    asks for --overwrite (it was a JSONDecodeError / TypeError traceback); cmax info says the same."""
+    src = _npz(tmp_path)
+    out = tmp_path / "r.h5"
+    rc, _, err = _run(capsys, src, "--out", out)
+    assert rc == 0, err
+    with h5py.File(out, "a") as f:
+        f.attrs["attrs_json"] = "{bad"
+    before = out.read_bytes()
+    rc, _, err = _run(capsys, src, "--out", out, "--resume")
+    assert rc == 2 and err.startswith(f"cmax: error: {out} exists but cannot be read ({out}: attribute attrs_json "
+                                      "is not JSON") and "use overwrite" in err, err
+    assert len(err.strip().splitlines()) == 1 and out.read_bytes() == before
+    rc = main(["info", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.startswith(f"cmax: error: {out}: attribute attrs_json is not JSON"), err
+
+
 def test_output_that_is_a_folder_is_refused_before_anything_is_written(tmp_path, capsys):
     src = _npz(tmp_path)
     folder = tmp_path / "out"
