@@ -212,6 +212,10 @@ def _evaluation(path: Path) -> dict:
         raise InfoError(f"{path / 'metrics.json'}: not JSON ({exc})") from exc
     if not isinstance(m, dict):
         raise InfoError(f"{path / 'metrics.json'}: not an evaluation (a JSON {type(m).__name__}, not an object)")
+    for key in ("sequence_metrics", "files"):
+        if not isinstance(m.get(key, {}), dict):
+            raise InfoError(f"{path / 'metrics.json'}: not an evaluation ({key} is a JSON "
+                            f"{type(m[key]).__name__}, not an object)")
     plain = {k: v for k, v in m.get("sequence_metrics", {}).items() if not isinstance(v, (dict, list))}
     out = {"kind": "evaluation", "method": m.get("method"), "sequence": m.get("sequence"), "dt": m.get("dt"),
            "protocol": m["protocol"].get("name") if isinstance(m.get("protocol"), dict) else m.get("protocol"),

@@ -176,6 +176,11 @@ def test_paths_it_does_not_know(files, tmp_path, capsys):
     (tmp_path / "ev" / "metrics.json").write_text("[1, 2]")
     rc, _, err = cli(capsys, tmp_path / "ev")
     assert rc == 2 and "metrics.json: not an evaluation (a JSON list, not an object)" in err
+    for key, value, kind in (("sequence_metrics", [1, 2], "list"), ("files", "pred.h5", "str")):
+        (tmp_path / "ev" / "metrics.json").write_text(json.dumps({"method": "m", key: value}))
+        rc, out, err = cli(capsys, tmp_path / "ev")
+        assert rc == 2 and out == "" and err == (f"cmax: error: {tmp_path / 'ev' / 'metrics.json'}: not an evaluation "
+                                                 f"({key} is a JSON {kind}, not an object)\n"), err
     (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
     rc, _, err = cli(capsys, tmp_path / "bad.pt")
     assert rc == 2 and "bad.pt: not a torch checkpoint (torch.save's zip archive); it is a file starting" in err
