@@ -500,14 +500,15 @@ def calibration_maps(camchain, need_right: bool = True, sensor_size=None) -> Rec
         raise CalibrationError(f"{folder}: rectifying the events needs one <scene>_left_x_map.txt in the "
                                f"calibration folder, found {len(found)}")
     scene = found[0].name[: -len("_left_x_map.txt")]
-    maps = read_rectification_maps(folder, scene)
+    try:  # each map against the events' sensor (one map of another shape is named, not its partner)
+        maps = read_rectification_maps(folder, scene, sensor_size=sensor_size)
+    except CalibrationError as exc:
+        if sensor_size is None or "map has shape" not in str(exc):
+            raise
+        raise CalibrationError(f"{exc} (the events' sensor, H x W)") from exc
     if need_right and maps.right_x is None:
         raise CalibrationError(f"{folder}: {scene}_right_x_map.txt: missing (the right camera's events are "
                                "rectified too)")
-    if sensor_size is not None and maps.left_x.shape != tuple(sensor_size):
-        h, w = maps.left_x.shape
-        raise CalibrationError(f"{folder}: the rectification maps are {h}x{w} (H x W), the events "
-                               f"{sensor_size[0]}x{sensor_size[1]}")
     return maps
 
 
@@ -517,9 +518,15 @@ def _map_path(folder, scene: str, side: str, axis: str) -> Path:
 
 def _read_map(path: Path) -> np.ndarray:
     try:
-        arr = np.loadtxt(path, dtype=np.float64, ndmin=2)
+        with warnings.catch_warnings():  # (an empty file: said below, not as loadtxt's warning)
+            warnings.simplefilter("ignore", UserWarning)
+            arr = np.loadtxt(path, dtype=np.float64, ndmin=2)
     except ValueError as exc:
         raise CalibrationError(f"{path}: not a numeric text map ({exc})") from exc
+    if arr.size == 0:
+        raise CalibrationError(f"{path}: an empty map (no numbers)")
+    if not np.all(np.isfinite(arr)):
+        raise CalibrationError(f"{path}: the map holds {int(np.count_nonzero(~np.isfinite(arr)))} NaN/inf value(s)")
     return arr
 
 

@@ -17,6 +17,7 @@ from eval.calibration import (
     CalibrationWarning,
     CameraCalibration,
     StereoCalibration,
+    calibration_maps,
     distort_equidistant,
     extrinsics_mismatch,
     find_camchain,
@@ -294,6 +295,36 @@ def test_maps_round_trip_and_errors(tmp_path):
         read_rectification_maps(tmp_path, "s")
     with pytest.raises(CalibrationError, match="one shape"):
         write_rectification_maps(tmp_path, "t", lx, ly[:, :4])
+
+
+def test_calibration_maps_name_the_map_at_fault(tmp_path):
+    """``calibration_maps`` holds each map to the events' sensor, so that a truncated map is named rather than
+    its whole partner (``... left_y_map.txt: map has shape (3, 5), expected (2, 5)`` before); an empty map, or
+    one holding NaN (which ended ``cmax solve --rectify`` in a ValueError traceback), is refused naming it."""
+    rng = np.random.default_rng(2)
+    lx, ly, rx, ry = rng.normal(size=(4, 3, 5)) * 100
+    write_rectification_maps(tmp_path, "s", lx, ly, rx, ry)
+    camchain = tmp_path / "camchain-s.yaml"
+    assert calibration_maps(camchain, sensor_size=(3, 5)).left_x.shape == (3, 5)
+    write_rectification_maps(tmp_path, "s", lx[:2], ly[:2], rx[:2], ry[:2])
+    with pytest.raises(CalibrationError, match=r"s_left_x_map.txt: map has shape \(2, 5\), expected \(3, 5\) "
+                                               r"\(the events' sensor, H x W\)$"):
+        calibration_maps(camchain, sensor_size=(3, 5))
+    write_rectification_maps(tmp_path, "s", lx, ly, rx, ry)
+    np.savetxt(tmp_path / "s_left_x_map.txt", lx[:2])
+    with pytest.raises(CalibrationError, match=r"s_left_x_map.txt: map has shape \(2, 5\), expected \(3, 5\)"):
+        calibration_maps(camchain, sensor_size=(3, 5))
+    bad = lx.copy()
+    bad[1, 2] = np.nan
+    write_rectification_maps(tmp_path, "s", lx, ly, bad, ry)
+    with pytest.raises(CalibrationError, match=r"s_right_x_map.txt: the map holds 1 NaN/inf value\(s\)$"):
+        calibration_maps(camchain, sensor_size=(3, 5))
+    write_rectification_maps(tmp_path, "s", lx, ly, rx, ry)
+    (tmp_path / "s_left_y_map.txt").write_text("")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(CalibrationError, match=r"s_left_y_map.txt: an empty map \(no numbers\)$"):
+            calibration_maps(camchain, sensor_size=(3, 5))
 
 
 def test_rectify_events():
