@@ -221,9 +221,10 @@ class MvsecData:
                 size = (int(img.shape[1]), int(img.shape[2]))
             elif "sensor_size" in group.attrs:  # written by write_mvsec_data for a camera without frames
                 stored = np.asarray(group.attrs["sensor_size"]).ravel()
-                if stored.shape != (2,) or stored.min() < 1:
+                if (stored.shape != (2,) or stored.dtype.kind not in "iuf" or not np.all(np.isfinite(stored))
+                        or stored.min() < 1 or not np.all(stored == np.round(stored))):  # (not truncated: 48.5)
                     raise MvsecFormatError(f"{self.path}: davis/{self.camera}: attribute sensor_size must be "
-                                           f"(H, W), got {stored.tolist()}")
+                                           f"(H, W), two positive integers, got {stored.tolist()}")
                 size = (int(stored[0]), int(stored[1]))
             if self._requested_size is not None:
                 if size is not None and size != self._requested_size:

@@ -307,6 +307,18 @@ def test_sensor_size_of_a_camera_without_frames(tmp_path):
         )
 
 
+@pytest.mark.parametrize("value", [np.array([b"48", b"64"]), np.array([np.nan, 64.0]), np.array([48.5, 64.0]),
+                                   np.array([-48, 64]), 5])
+def test_a_malformed_sensor_size_attribute_is_named(tmp_path, value):
+    """The camera group's ``sensor_size`` attribute must be two positive whole numbers: strings or NaN gave a
+    numpy traceback, 48.5 was truncated to 48 without a word."""
+    ev = _events(200, 7)
+    path = write_mvsec_data(tmp_path / "s_data.hdf5", {"left": {"events": ev, "sensor_size": (H, W)}})
+    _edit(path, lambda f: f["davis/left"].attrs.__setitem__("sensor_size", value))
+    with pytest.raises(MvsecFormatError, match=r"s_data.hdf5: davis/left: attribute sensor_size must be \(H, W\)"):
+        MvsecData(path).open()
+
+
 def test_other_kinds_of_file_are_named(tmp_path):
     """A cmax result file or an MVSEC ground-truth file given as event data: the error says what it is."""
     result = tmp_path / "pred.h5"
