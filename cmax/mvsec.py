@@ -376,8 +376,20 @@ class MvsecData:
         count = int(count)
         if count < 2:
             raise ValueError(f"count must be >= 2 events, got {count}")
-        return [(self._time_at(k * count), self._time_at((k + 1) * count - 1), k * count, (k + 1) * count)
-                for k in range(self.num_events // count)]
+        windows = []
+        for k in range(self.num_events // count):
+            e0, e1 = k * count, (k + 1) * count
+            t0, t1 = self._time_at(e0), self._time_at(e1 - 1)
+            if not (np.isfinite(t0) and np.isfinite(t1)):
+                # a NaN/inf time at the window's edge: its span from the window's finite times (the window is
+                # then flagged invalid_events when solved, as a frame window holding the row is), not a run
+                # stopped on window bounds that are no numbers; none finite: no span (zero_duration)
+                t = np.asarray(self._read("events", np.s_[e0:e1, 2]), dtype=np.float64)
+                t = t[np.isfinite(t)]
+                before = windows[-1][1] if windows else 0.0
+                t0, t1 = (float(t[0]), float(t[-1])) if t.size else (before, before)
+            windows.append((t0, t1, e0, e1))
+        return windows
 
     def frame_windows(self, dt: int = 1, step: int = 1, start: int = 0,
                       stop: int | None = None) -> list[tuple[float, float, int, int]]:

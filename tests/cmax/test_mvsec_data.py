@@ -319,6 +319,31 @@ def test_a_malformed_sensor_size_attribute_is_named(tmp_path, value):
         MvsecData(path).open()
 
 
+def test_count_windows_with_a_nan_time_at_an_edge(tmp_path):
+    """A window of ``count_windows`` whose first or last event's time is NaN spans its finite times (it is
+    flagged invalid_events when solved); one with no finite time has no span. Before, its bounds were NaN,
+    and ``cmax solve --window-events`` stopped on them."""
+    ev = _events(400, 3)
+    path = write_mvsec_data(tmp_path / "n_data.hdf5", {"left": {"events": ev, "sensor_size": (H, W)}})
+    with MvsecData(path) as data:
+        clean = data.count_windows(100)
+
+    def nan_times(f):
+        a = f["davis/left/events"][()]
+        a[100, 2] = a[299, 2] = np.nan  # window 1's first event, window 2's last
+        a[300:400, 2] = np.nan  # all of window 3
+        del f["davis/left/events"]
+        f["davis/left/events"] = a
+
+    _edit(path, nan_times)
+    with MvsecData(path) as data:
+        windows = data.count_windows(100)
+    assert windows[0] == clean[0]
+    assert windows[1] == (float(ev[101, 2]), clean[1][1], 100, 200)
+    assert windows[2] == (clean[2][0], float(ev[298, 2]), 200, 300)
+    assert windows[3] == (windows[2][1], windows[2][1], 300, 400)
+
+
 def test_other_kinds_of_file_are_named(tmp_path):
     """A cmax result file or an MVSEC ground-truth file given as event data: the error says what it is."""
     result = tmp_path / "pred.h5"

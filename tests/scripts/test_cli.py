@@ -274,6 +274,26 @@ def test_solve_mvsec_by_event_count(tmp_path, capsys):
     assert rc == 2 and "--dt applies to frame windows" in err
 
 
+def test_a_nan_time_at_the_edge_of_an_event_count_window_flags_it(tmp_path, capsys):
+    """--window-events on an MVSEC file with a NaN time as a window's first event: that window is flagged
+    invalid_events and the others solved (the run stopped with 'window 1: times must be finite'); --resume
+    reuses the finished result."""
+    path, _ = _mvsec(tmp_path)
+    with h5py.File(path, "a") as f:
+        ev = f["davis/left/events"][()]
+        ev[700, 2] = np.nan
+        del f["davis/left/events"]
+        f["davis/left/events"] = ev
+    out = tmp_path / "count.h5"
+    rc, stdout, err = _run(capsys, path, "--out", out, "--window-events", 700)
+    assert rc == 0, err
+    r = read_result(out, load_flow=False)
+    assert r.status[1].startswith("invalid_events: ") and "rows [700, 1400): field 't' holds 1 NaN/inf" in r.status[1]
+    assert all(not s.startswith("invalid_events") for k, s in enumerate(r.status) if k != 1)
+    rc, stdout, err = _run(capsys, path, "--out", out, "--window-events", 700, "--resume")
+    assert rc == 0 and "(0 solved now, 4 reused)" in stdout, err
+
+
 def _truncated(tmp_path):
     path, _ = _mvsec(tmp_path, name="full_data.hdf5")
     cut = tmp_path / "cut_data.hdf5"
