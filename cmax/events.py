@@ -335,6 +335,8 @@ def load_npz(path: str | Path, sensor_size: tuple[int, int] | None = None, *,
     path = Path(path)
     if not path.exists():
         raise EventsError(f"{path}: no such file")
+    if not path.is_file():  # (a folder, or a named pipe, whose read would wait for a writer)
+        raise EventsError(f"{path}: not a regular file")
     try:
         with open(path, "rb") as fh:
             head = fh.read(4)

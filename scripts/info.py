@@ -275,6 +275,8 @@ def describe(path: str | os.PathLike) -> dict:
         else:
             raise InfoError(f"{path}: a folder without metrics.json (evaluation), checkpoint.pt (training run), a "
                             "camchain yaml (calibration), part files (an unfinished run) or *_data.hdf5 sequences")
+    elif not path.is_file():  # a named pipe or a device: reading it could wait for ever
+        raise InfoError(f"{path}: not a regular file or folder")
     elif path.suffix.lower() == ".npz":
         facts = _events_npz(path)
     elif path.suffix.lower() in (".pt", ".pth"):

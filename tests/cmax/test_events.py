@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import re
 import warnings
 from pathlib import Path
@@ -354,6 +355,16 @@ def test_npz_bad_data_names_the_file(tmp_path):
     np.savez(path, t=np.array([3, 1, 2]), x=np.zeros(3), y=np.zeros(3), p=np.ones(3))
     with pytest.raises(EventsError, match=r"unsorted\.npz: timestamps are not sorted"):
         E.load_npz(path)
+
+
+@pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="named pipes")
+def test_npz_that_is_no_regular_file(tmp_path):
+    """A folder or a named pipe named like an .npz is refused at once (reading the pipe waited for a writer)."""
+    os.mkfifo(tmp_path / "pipe.npz")
+    (tmp_path / "dir.npz").mkdir()
+    for name in ("pipe.npz", "dir.npz"):
+        with pytest.raises(EventsError, match=rf"^{re.escape(str(tmp_path / name))}: not a regular file$"):
+            E.load_npz(tmp_path / name)
 
 
 def test_npz_narrow_float_times(tmp_path):

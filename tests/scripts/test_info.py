@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import h5py
@@ -184,6 +185,17 @@ def test_paths_it_does_not_know(files, tmp_path, capsys):
     (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
     rc, _, err = cli(capsys, tmp_path / "bad.pt")
     assert rc == 2 and "bad.pt: not a torch checkpoint (torch.save's zip archive); it is a file starting" in err
+
+
+@pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="named pipes")
+def test_a_named_pipe_is_named_not_read(tmp_path, capsys):
+    """A named pipe (of any suffix) is said not to be a regular file; opening it waited for a writer."""
+    for name in ("pipe.h5", "pipe.npz"):
+        os.mkfifo(tmp_path / name)
+    rc, out, err = cli(capsys, tmp_path / "pipe.h5", tmp_path / "pipe.npz")
+    assert rc == 2 and out == ""
+    assert err.splitlines() == [f"cmax: error: {tmp_path / n}: not a regular file or folder" for n in ("pipe.h5",
+                                                                                                         "pipe.npz")]
 
 
 def test_training_run_folder(tmp_path, capsys):
