@@ -198,17 +198,8 @@ class MvsecData:
             if ev.dtype.itemsize < 8 and ev.shape[0] > 0:
                 # a narrower float holds pixel coordinates, but not the times of a long clock (MVSEC's are
                 # seconds since 1970: float32 values 128 s apart there)
-                ends = np.abs(np.array([ev[0, 2], ev[-1, 2]], dtype=np.float64))
-                ends = ends[np.isfinite(ends)]
-                t_max = float(ends.max()) if ends.size else 0.0
-                step = float(np.spacing(ev.dtype.type(t_max)))
-                what = (f"times stored as {ev.dtype} are {step:.3g} s apart at t = {t_max:.6g} s; store the events "
-                        "as float64")
-                if step > 1e-3:
-                    raise self._err("events", f"{what} (the windows' event timing is lost)")
-                if step > 1e-6:
-                    warnings.warn(f"{self.path}: {_group_key(self.camera, 'events')}: {what} for microsecond "
-                                  "timing", stacklevel=2)
+                self._check_time_resolution("events", ev.dtype, (ev[0, 2], ev[-1, 2]), "the events",
+                                            "the windows' event timing is lost")
             self._num_events = int(ev.shape[0])
             size = None
             img = group.get("image_raw")
@@ -239,6 +230,9 @@ class MvsecData:
                 if not isinstance(ts, h5py.Dataset) or ts.ndim != 1 or ts.dtype.kind != "f":
                     raise self._err("image_raw_ts", f"must be (M,) float64, got "
                                                     f"{getattr(ts, 'shape', '?')} {getattr(ts, 'dtype', '')}")
+                if ts.dtype.itemsize < 8 and ts.shape[0] > 0:  # (the same rule: the windows' bounds)
+                    self._check_time_resolution("image_raw_ts", ts.dtype, (ts[0], ts[-1]), "the frame times",
+                                                "the frame windows' bounds are lost")
                 if img is not None and ts.shape[0] != img.shape[0]:
                     raise self._err("image_raw_ts", f"has {ts.shape[0]} entries but image_raw has "
                                                     f"{img.shape[0]} frames")
@@ -252,6 +246,19 @@ class MvsecData:
         except OSError as exc:  # a truncated file can open and fail on the first read
             raise MvsecFormatError(f"{self.path}: cannot read (truncated or corrupt HDF5 file): "
                                    f"{exc}") from exc
+
+    def _check_time_resolution(self, name: str, dtype, ends, what: str, lost: str) -> None:
+        """MvsecFormatError where times of a float ``dtype`` narrower than float64 are over a millisecond apart at
+        the larger of ``ends`` (the first and last time), a warning above a microsecond."""
+        ends = np.abs(np.asarray(ends, dtype=np.float64))
+        ends = ends[np.isfinite(ends)]
+        t_max = float(ends.max()) if ends.size else 0.0
+        step = float(np.spacing(np.dtype(dtype).type(t_max)))
+        text = f"times stored as {dtype} are {step:.3g} s apart at t = {t_max:.6g} s; store {what} as float64"
+        if step > 1e-3:
+            raise self._err(name, f"{text} ({lost})")
+        if step > 1e-6:
+            warnings.warn(f"{self.path}: {_group_key(self.camera, name)}: {text} for microsecond timing", stacklevel=3)
 
     def _dataset(self, name: str) -> h5py.Dataset:
         f = self.open()._file

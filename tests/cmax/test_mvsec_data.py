@@ -254,6 +254,28 @@ def test_float32_times_warn_where_they_lose_microseconds(tmp_path):
         MvsecData(path).open().close()
 
 
+def test_float32_frame_times_are_held_to_the_events_rule(tmp_path):
+    """image_raw_ts stored as float32: the frame windows' bounds are those times, so the events' rule holds
+    (MVSEC's epoch clock, 128 s apart: refused; every window was zero_duration, after a warning about the
+    indices), the simulator's clock at 1000 s warns."""
+    path, ev, ts, _, _ = _sequence(tmp_path, right=False)
+
+    def narrow(offset):
+        def edit(f):
+            del f["davis/left/image_raw_ts"]
+            f["davis/left/image_raw_ts"] = (ts + offset).astype(np.float32)
+        return edit
+
+    _edit(path, narrow(0.0))
+    with pytest.raises(MvsecFormatError, match=r"davis/left/image_raw_ts: times stored as float32 are 128 s apart at "
+                                               r"t = 1\.5e\+09 s; store the frame times as float64 \(the frame "
+                                               r"windows' bounds are lost\)"):
+        MvsecData(path).open()
+    _edit(path, narrow(1000.0 - ts[0]))
+    with pytest.warns(UserWarning, match=r"image_raw_ts: times stored as float32 are 6.1e-05 s apart at t = 100\d"):
+        MvsecData(path).open().close()
+
+
 def test_writer_validates_and_is_atomic(tmp_path):
     ev = _events(100, 5)
     with pytest.raises(MvsecFormatError, match="not sorted"):
