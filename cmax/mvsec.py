@@ -320,6 +320,10 @@ class MvsecData:
         """(``imu`` (K, 6), ``imu_ts`` (K,)) as float64, or None when the file has no IMU data."""
         if not (self.has("imu") and self.has("imu_ts")):
             return None
+        ts = self._dataset("imu_ts")
+        if ts.dtype.kind == "f" and ts.dtype.itemsize < 8 and ts.ndim == 1 and ts.shape[0]:  # the events' rule
+            self._check_time_resolution("imu_ts", ts.dtype, (ts[0], ts[-1]), "the IMU's times",
+                                        "the windows' gyro rates are lost")
         return (np.asarray(self._read("imu"), np.float64), np.asarray(self._read("imu_ts"), np.float64))
 
     # -- events ---------------------------------------------------------------------------------------

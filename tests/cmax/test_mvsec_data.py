@@ -276,6 +276,26 @@ def test_float32_frame_times_are_held_to_the_events_rule(tmp_path):
         MvsecData(path).open().close()
 
 
+def test_float32_imu_times_are_held_to_the_events_rule(tmp_path):
+    """imu_ts stored as float32 on MVSEC's epoch clock (128 s apart) is named as such, not left to ``--gyro``'s
+    'times must increase strictly (ts[0] = 1500000000.0, ts[1] = 1500000000.0)'."""
+    ev = _events(200, 7)
+    ts = 1.5e9 + np.arange(50) / 1000.0
+    path = write_mvsec_data(tmp_path / "i_data.hdf5", {"left": {"events": ev, "sensor_size": (H, W)}},
+                            imu=(np.zeros((50, 6)), ts))
+    with MvsecData(path) as data:
+        np.testing.assert_array_equal(data.imu()[1], ts)
+
+    def narrow(f):
+        del f["davis/left/imu_ts"]
+        f["davis/left/imu_ts"] = ts.astype(np.float32)
+
+    _edit(path, narrow)
+    with MvsecData(path) as data, pytest.raises(MvsecFormatError, match=r"i_data.hdf5: davis/left/imu_ts: times stored "
+                                                                        r"as float32 are 128 s apart"):
+        data.imu()
+
+
 def test_writer_validates_and_is_atomic(tmp_path):
     ev = _events(100, 5)
     with pytest.raises(MvsecFormatError, match="not sorted"):
