@@ -369,26 +369,37 @@ def load_npz(path: str | Path, sensor_size: tuple[int, int] | None = None, *,
         raise EventsError(f"{path}: {exc}") from exc
 
 
+#: float times narrower than float64 more than this far apart (s) at their largest value are refused, more than
+#: :data:`TIME_STEP_WARN_S` warned about (an absolute clock in float32 seconds: 128 s apart at 1.5e9 s)
+TIME_STEP_ERROR_S = 1e-3
+TIME_STEP_WARN_S = 1e-6
+
+
+def float_time_step(dtype, ends, scale: float = 1.0) -> tuple[float, float]:
+    """``(t_max, step_s)``: the largest finite ``|end|`` of times stored as the float ``dtype`` (in units of
+    ``scale`` seconds) and the spacing of that dtype there, in seconds (0 without a finite end)."""
+    ends = np.abs(np.asarray(ends, dtype=np.float64))
+    ends = ends[np.isfinite(ends)]
+    t_max = float(ends.max()) if ends.size else 0.0
+    return t_max, float(np.spacing(np.dtype(dtype).type(t_max))) * float(scale)
+
+
 def _check_time_resolution(path: Path, t: np.ndarray, time_unit: str | None) -> None:
     """The rule :class:`cmax.mvsec.MvsecData` holds its files to, for an ``.npz``'s floating-point ``t`` narrower
-    than float64: an :class:`EventsError` where its values are over a millisecond apart at its largest time (an
-    absolute clock in float32 seconds: 128 s apart at 1.5e9 s, every event in one window of no duration), a
-    warning above a microsecond."""
+    than float64: an :class:`EventsError` where its values are over :data:`TIME_STEP_ERROR_S` apart at its
+    largest time (every event in one window of no duration), a warning above :data:`TIME_STEP_WARN_S`."""
     if not (t.dtype.kind == "f" and t.dtype.itemsize < 8 and t.size):
         return
     scale = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}.get("s" if time_unit is None else time_unit)
-    ends = np.abs(np.array([t.min(), t.max()], dtype=np.float64))
-    ends = ends[np.isfinite(ends)]
-    if scale is None or not ends.size:  # (an unknown unit, NaN times: from_arrays names them)
+    if scale is None:  # (an unknown unit: from_arrays names it)
         return
-    t_max = float(ends.max())
-    step = float(np.spacing(t.dtype.type(t_max))) * scale
+    t_max, step = float_time_step(t.dtype, [t.min(), t.max()], scale)
     what = (f"t: times stored as {t.dtype} are {step:.3g} s apart at t = {t_max:.6g}"
             f"{'' if time_unit in (None, 's') else ' ' + time_unit}; store them as float64 seconds or integer "
             "microseconds")
-    if step > 1e-3:
+    if step > TIME_STEP_ERROR_S:
         raise EventsError(f"{path}: {what} (the windows' event timing is lost)")
-    if step > 1e-6:
+    if step > TIME_STEP_WARN_S:
         warnings.warn(f"{path}: {what} for microsecond timing", stacklevel=3)
 
 

@@ -34,7 +34,7 @@ import h5py
 import numpy as np
 
 from .atomic import atomic_path
-from .events import Events, EventsError, from_mvsec
+from .events import TIME_STEP_ERROR_S, TIME_STEP_WARN_S, Events, EventsError, float_time_step, from_mvsec
 
 __all__ = [
     "DEFAULT_SENSOR_SIZE",
@@ -250,14 +250,11 @@ class MvsecData:
     def _check_time_resolution(self, name: str, dtype, ends, what: str, lost: str) -> None:
         """MvsecFormatError where times of a float ``dtype`` narrower than float64 are over a millisecond apart at
         the larger of ``ends`` (the first and last time), a warning above a microsecond."""
-        ends = np.abs(np.asarray(ends, dtype=np.float64))
-        ends = ends[np.isfinite(ends)]
-        t_max = float(ends.max()) if ends.size else 0.0
-        step = float(np.spacing(np.dtype(dtype).type(t_max)))
+        t_max, step = float_time_step(dtype, ends)
         text = f"times stored as {dtype} are {step:.3g} s apart at t = {t_max:.6g} s; store {what} as float64"
-        if step > 1e-3:
+        if step > TIME_STEP_ERROR_S:
             raise self._err(name, f"{text} ({lost})")
-        if step > 1e-6:
+        if step > TIME_STEP_WARN_S:
             warnings.warn(f"{self.path}: {_group_key(self.camera, name)}: {text} for microsecond timing", stacklevel=3)
 
     def _dataset(self, name: str) -> h5py.Dataset:
