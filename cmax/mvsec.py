@@ -34,7 +34,7 @@ import h5py
 import numpy as np
 
 from .atomic import atomic_path
-from .events import Events, EventsError, from_mvsec
+from .events import TIME_STEP_ERROR_S, TIME_STEP_WARN_S, Events, EventsError, float_time_step, from_mvsec
 
 __all__ = [
     "DEFAULT_SENSOR_SIZE",
@@ -198,17 +198,8 @@ class MvsecData:
             if ev.dtype.itemsize < 8 and ev.shape[0] > 0:
                 # a narrower float holds pixel coordinates, but not the times of a long clock (MVSEC's are
                 # seconds since 1970: float32 values 128 s apart there)
-                ends = np.abs(np.array([ev[0, 2], ev[-1, 2]], dtype=np.float64))
-                ends = ends[np.isfinite(ends)]
-                t_max = float(ends.max()) if ends.size else 0.0
-                step = float(np.spacing(ev.dtype.type(t_max)))
-                what = (f"times stored as {ev.dtype} are {step:.3g} s apart at t = {t_max:.6g} s; store the events "
-                        "as float64")
-                if step > 1e-3:
-                    raise self._err("events", f"{what} (the windows' event timing is lost)")
-                if step > 1e-6:
-                    warnings.warn(f"{self.path}: {_group_key(self.camera, 'events')}: {what} for microsecond "
-                                  "timing", stacklevel=2)
+                self._check_time_resolution("events", ev.dtype, (ev[0, 2], ev[-1, 2]), "the events",
+                                            "the windows' event timing is lost")
             self._num_events = int(ev.shape[0])
             size = None
             img = group.get("image_raw")
@@ -221,9 +212,10 @@ class MvsecData:
                 size = (int(img.shape[1]), int(img.shape[2]))
             elif "sensor_size" in group.attrs:  # written by write_mvsec_data for a camera without frames
                 stored = np.asarray(group.attrs["sensor_size"]).ravel()
-                if stored.shape != (2,) or stored.min() < 1:
+                if (stored.shape != (2,) or stored.dtype.kind not in "iuf" or not np.all(np.isfinite(stored))
+                        or stored.min() < 1 or not np.all(stored == np.round(stored))):  # (not truncated: 48.5)
                     raise MvsecFormatError(f"{self.path}: davis/{self.camera}: attribute sensor_size must be "
-                                           f"(H, W), got {stored.tolist()}")
+                                           f"(H, W), two positive integers, got {stored.tolist()}")
                 size = (int(stored[0]), int(stored[1]))
             if self._requested_size is not None:
                 if size is not None and size != self._requested_size:
@@ -238,6 +230,9 @@ class MvsecData:
                 if not isinstance(ts, h5py.Dataset) or ts.ndim != 1 or ts.dtype.kind != "f":
                     raise self._err("image_raw_ts", f"must be (M,) float64, got "
                                                     f"{getattr(ts, 'shape', '?')} {getattr(ts, 'dtype', '')}")
+                if ts.dtype.itemsize < 8 and ts.shape[0] > 0:  # (the same rule: the windows' bounds)
+                    self._check_time_resolution("image_raw_ts", ts.dtype, (ts[0], ts[-1]), "the frame times",
+                                                "the frame windows' bounds are lost")
                 if img is not None and ts.shape[0] != img.shape[0]:
                     raise self._err("image_raw_ts", f"has {ts.shape[0]} entries but image_raw has "
                                                     f"{img.shape[0]} frames")
@@ -251,6 +246,16 @@ class MvsecData:
         except OSError as exc:  # a truncated file can open and fail on the first read
             raise MvsecFormatError(f"{self.path}: cannot read (truncated or corrupt HDF5 file): "
                                    f"{exc}") from exc
+
+    def _check_time_resolution(self, name: str, dtype, ends, what: str, lost: str) -> None:
+        """MvsecFormatError where times of a float ``dtype`` narrower than float64 are over a millisecond apart at
+        the larger of ``ends`` (the first and last time), a warning above a microsecond."""
+        t_max, step = float_time_step(dtype, ends)
+        text = f"times stored as {dtype} are {step:.3g} s apart at t = {t_max:.6g} s; store {what} as float64"
+        if step > TIME_STEP_ERROR_S:
+            raise self._err(name, f"{text} ({lost})")
+        if step > TIME_STEP_WARN_S:
+            warnings.warn(f"{self.path}: {_group_key(self.camera, name)}: {text} for microsecond timing", stacklevel=3)
 
     def _dataset(self, name: str) -> h5py.Dataset:
         f = self.open()._file
@@ -312,6 +317,10 @@ class MvsecData:
         """(``imu`` (K, 6), ``imu_ts`` (K,)) as float64, or None when the file has no IMU data."""
         if not (self.has("imu") and self.has("imu_ts")):
             return None
+        ts = self._dataset("imu_ts")
+        if ts.dtype.kind == "f" and ts.dtype.itemsize < 8 and ts.ndim == 1 and ts.shape[0]:  # the events' rule
+            self._check_time_resolution("imu_ts", ts.dtype, (ts[0], ts[-1]), "the IMU's times",
+                                        "the windows' gyro rates are lost")
         return (np.asarray(self._read("imu"), np.float64), np.asarray(self._read("imu_ts"), np.float64))
 
     # -- events ---------------------------------------------------------------------------------------
@@ -375,8 +384,20 @@ class MvsecData:
         count = int(count)
         if count < 2:
             raise ValueError(f"count must be >= 2 events, got {count}")
-        return [(self._time_at(k * count), self._time_at((k + 1) * count - 1), k * count, (k + 1) * count)
-                for k in range(self.num_events // count)]
+        windows = []
+        for k in range(self.num_events // count):
+            e0, e1 = k * count, (k + 1) * count
+            t0, t1 = self._time_at(e0), self._time_at(e1 - 1)
+            if not (np.isfinite(t0) and np.isfinite(t1)):
+                # a NaN/inf time at the window's edge: its span from the window's finite times (the window is
+                # then flagged invalid_events when solved, as a frame window holding the row is), not a run
+                # stopped on window bounds that are no numbers; none finite: no span (zero_duration)
+                t = np.asarray(self._read("events", np.s_[e0:e1, 2]), dtype=np.float64)
+                t = t[np.isfinite(t)]
+                before = windows[-1][1] if windows else 0.0
+                t0, t1 = (float(t[0]), float(t[-1])) if t.size else (before, before)
+            windows.append((t0, t1, e0, e1))
+        return windows
 
     def frame_windows(self, dt: int = 1, step: int = 1, start: int = 0,
                       stop: int | None = None) -> list[tuple[float, float, int, int]]:

@@ -254,6 +254,48 @@ def test_float32_times_warn_where_they_lose_microseconds(tmp_path):
         MvsecData(path).open().close()
 
 
+def test_float32_frame_times_are_held_to_the_events_rule(tmp_path):
+    """image_raw_ts stored as float32: the frame windows' bounds are those times, so the events' rule holds
+    (MVSEC's epoch clock, 128 s apart: refused; every window was zero_duration, after a warning about the
+    indices), the simulator's clock at 1000 s warns."""
+    path, ev, ts, _, _ = _sequence(tmp_path, right=False)
+
+    def narrow(offset):
+        def edit(f):
+            del f["davis/left/image_raw_ts"]
+            f["davis/left/image_raw_ts"] = (ts + offset).astype(np.float32)
+        return edit
+
+    _edit(path, narrow(0.0))
+    with pytest.raises(MvsecFormatError, match=r"davis/left/image_raw_ts: times stored as float32 are 128 s apart at "
+                                               r"t = 1\.5e\+09 s; store the frame times as float64 \(the frame "
+                                               r"windows' bounds are lost\)"):
+        MvsecData(path).open()
+    _edit(path, narrow(1000.0 - ts[0]))
+    with pytest.warns(UserWarning, match=r"image_raw_ts: times stored as float32 are 6.1e-05 s apart at t = 100\d"):
+        MvsecData(path).open().close()
+
+
+def test_float32_imu_times_are_held_to_the_events_rule(tmp_path):
+    """imu_ts stored as float32 on MVSEC's epoch clock (128 s apart) is named as such, not left to ``--gyro``'s
+    'times must increase strictly (ts[0] = 1500000000.0, ts[1] = 1500000000.0)'."""
+    ev = _events(200, 7)
+    ts = 1.5e9 + np.arange(50) / 1000.0
+    path = write_mvsec_data(tmp_path / "i_data.hdf5", {"left": {"events": ev, "sensor_size": (H, W)}},
+                            imu=(np.zeros((50, 6)), ts))
+    with MvsecData(path) as data:
+        np.testing.assert_array_equal(data.imu()[1], ts)
+
+    def narrow(f):
+        del f["davis/left/imu_ts"]
+        f["davis/left/imu_ts"] = ts.astype(np.float32)
+
+    _edit(path, narrow)
+    with MvsecData(path) as data, pytest.raises(MvsecFormatError, match=r"i_data.hdf5: davis/left/imu_ts: times stored "
+                                                                        r"as float32 are 128 s apart"):
+        data.imu()
+
+
 def test_writer_validates_and_is_atomic(tmp_path):
     ev = _events(100, 5)
     with pytest.raises(MvsecFormatError, match="not sorted"):
@@ -305,6 +347,43 @@ def test_sensor_size_of_a_camera_without_frames(tmp_path):
                 }
             },
         )
+
+
+@pytest.mark.parametrize("value", [np.array([b"48", b"64"]), np.array([np.nan, 64.0]), np.array([48.5, 64.0]),
+                                   np.array([-48, 64]), 5])
+def test_a_malformed_sensor_size_attribute_is_named(tmp_path, value):
+    """The camera group's ``sensor_size`` attribute must be two positive whole numbers: strings or NaN gave a
+    numpy traceback, 48.5 was truncated to 48 without a word."""
+    ev = _events(200, 7)
+    path = write_mvsec_data(tmp_path / "s_data.hdf5", {"left": {"events": ev, "sensor_size": (H, W)}})
+    _edit(path, lambda f: f["davis/left"].attrs.__setitem__("sensor_size", value))
+    with pytest.raises(MvsecFormatError, match=r"s_data.hdf5: davis/left: attribute sensor_size must be \(H, W\)"):
+        MvsecData(path).open()
+
+
+def test_count_windows_with_a_nan_time_at_an_edge(tmp_path):
+    """A window of ``count_windows`` whose first or last event's time is NaN spans its finite times (it is
+    flagged invalid_events when solved); one with no finite time has no span. Before, its bounds were NaN,
+    and ``cmax solve --window-events`` stopped on them."""
+    ev = _events(400, 3)
+    path = write_mvsec_data(tmp_path / "n_data.hdf5", {"left": {"events": ev, "sensor_size": (H, W)}})
+    with MvsecData(path) as data:
+        clean = data.count_windows(100)
+
+    def nan_times(f):
+        a = f["davis/left/events"][()]
+        a[100, 2] = a[299, 2] = np.nan  # window 1's first event, window 2's last
+        a[300:400, 2] = np.nan  # all of window 3
+        del f["davis/left/events"]
+        f["davis/left/events"] = a
+
+    _edit(path, nan_times)
+    with MvsecData(path) as data:
+        windows = data.count_windows(100)
+    assert windows[0] == clean[0]
+    assert windows[1] == (float(ev[101, 2]), clean[1][1], 100, 200)
+    assert windows[2] == (clean[2][0], float(ev[298, 2]), 200, 300)
+    assert windows[3] == (windows[2][1], windows[2][1], 300, 400)
 
 
 def test_other_kinds_of_file_are_named(tmp_path):

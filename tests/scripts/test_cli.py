@@ -274,6 +274,26 @@ def test_solve_mvsec_by_event_count(tmp_path, capsys):
     assert rc == 2 and "--dt applies to frame windows" in err
 
 
+def test_a_nan_time_at_the_edge_of_an_event_count_window_flags_it(tmp_path, capsys):
+    """--window-events on an MVSEC file with a NaN time as a window's first event: that window is flagged
+    invalid_events and the others solved (the run stopped with 'window 1: times must be finite'); --resume
+    reuses the finished result."""
+    path, _ = _mvsec(tmp_path)
+    with h5py.File(path, "a") as f:
+        ev = f["davis/left/events"][()]
+        ev[700, 2] = np.nan
+        del f["davis/left/events"]
+        f["davis/left/events"] = ev
+    out = tmp_path / "count.h5"
+    rc, stdout, err = _run(capsys, path, "--out", out, "--window-events", 700)
+    assert rc == 0, err
+    r = read_result(out, load_flow=False)
+    assert r.status[1].startswith("invalid_events: ") and "rows [700, 1400): field 't' holds 1 NaN/inf" in r.status[1]
+    assert all(not s.startswith("invalid_events") for k, s in enumerate(r.status) if k != 1)
+    rc, stdout, err = _run(capsys, path, "--out", out, "--window-events", 700, "--resume")
+    assert rc == 0 and "(0 solved now, 4 reused)" in stdout, err
+
+
 def _truncated(tmp_path):
     path, _ = _mvsec(tmp_path, name="full_data.hdf5")
     cut = tmp_path / "cut_data.hdf5"
@@ -305,6 +325,13 @@ def _float32_times(tmp_path):
     return path
 
 
+def _float32_npz(tmp_path):
+    x, y, t, p = _moving_events()
+    path = tmp_path / "f32.npz"
+    np.savez(path, t=(t + 1.5e9).astype(np.float32), x=x, y=y, p=p, sensor_size=np.array([H, W]))
+    return path
+
+
 @pytest.mark.parametrize(
     ("make", "extra", "message"),
     [
@@ -312,12 +339,15 @@ def _float32_times(tmp_path):
                                                           "no window of dt = 4 frames"),
         (_float32_times, [], "times stored as float32 are 128 s apart at t = 1.5e+09 s; store the events as "
                              "float64 (the windows' event timing is lost)"),
+        (_float32_npz, [], "f32.npz: t: times stored as float32 are 128 s apart at t = 1.5e+09; store them as "
+                           "float64 seconds or integer microseconds (the windows' event timing is lost)"),
         (lambda p: _npz(p), ["--patch-size", "1000"], "--patch-size 1000 is larger than the 48 x 64 sensor"),
         (lambda p: p / "events.txt", [], "EVENTS must be an MVSEC"),
         (lambda p: _npz(p), ["--window-ms", "0"], "--window-ms must be a positive number"),
         (lambda p: _npz(p), ["--window-ms", "-5"], "--window-ms must be a positive number"),
         (lambda p: _npz(p), ["--window-ms", "nan"], "--window-ms must be a positive number"),
         (lambda p: _npz(p), ["--window-events", "0"], "--window-events must be >= 1"),
+        (lambda p: _mvsec(p)[0], ["--window-events", "1"], "--window-events on an MVSEC file must be >= 2"),
         (lambda p: _npz(p), ["--jobs", "0"], "--jobs must be >= 1"),
         (lambda p: _npz(p), ["--dt", "4"], "--dt applies to MVSEC"),
         (lambda p: _npz(p, sensor_size=False), ["--sensor-size", "20", "20"], "outside the sensor 20x20"),
@@ -340,6 +370,39 @@ def test_bad_input_one_line_status_2(tmp_path, capsys, make, extra, message):
     assert len(lines) == 1 and lines[0].startswith("cmax: error: "), err
     assert message in lines[0]
     assert "Traceback" not in err and not (tmp_path / "out.h5").exists()
+
+
+def test_a_calibration_that_is_not_text_is_a_one_line_error(tmp_path, capsys):
+    """A binary file given as --calib (cmax solve) or to cmax info names the file (it was a UnicodeDecodeError
+    traceback in cmax solve, and a message without the file in cmax info)."""
+    src, _ = _mvsec(tmp_path)
+    calib = tmp_path / "camchain-bin.yaml"
+    calib.write_bytes(b"\xff\xfe\x00 not yaml")
+    rc, _, err = _run(capsys, src, "--out", tmp_path / "r.h5", "--method", "rotation", "--calib", calib)
+    assert rc == 2 and err.startswith("cmax: error: --calib: ") and f"{calib}: not a text (YAML) file" in err, err
+    assert "Traceback" not in err and not (tmp_path / "r.h5").exists()
+    rc = main(["info", str(calib)])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.startswith(f"cmax: error: {calib}: not a text (YAML) file"), err
+
+
+def test_resume_onto_a_damaged_result_is_a_one_line_error(tmp_path, capsys):
+    """--resume onto a result whose settings (attrs_json) or status are damaged names the file and the key and
+    asks for --overwrite (it was a JSONDecodeError / TypeError traceback); cmax info says the same."""
+    src = _npz(tmp_path)
+    out = tmp_path / "r.h5"
+    rc, _, err = _run(capsys, src, "--out", out)
+    assert rc == 0, err
+    with h5py.File(out, "a") as f:
+        f.attrs["attrs_json"] = "{bad"
+    before = out.read_bytes()
+    rc, _, err = _run(capsys, src, "--out", out, "--resume")
+    assert rc == 2 and err.startswith(f"cmax: error: {out} exists but cannot be read ({out}: attribute attrs_json "
+                                      "is not JSON") and "use overwrite" in err, err
+    assert len(err.strip().splitlines()) == 1 and out.read_bytes() == before
+    rc = main(["info", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.startswith(f"cmax: error: {out}: attribute attrs_json is not JSON"), err
 
 
 def test_output_that_is_a_folder_is_refused_before_anything_is_written(tmp_path, capsys):

@@ -673,3 +673,47 @@ def test_warm_start_chains_give_the_same_file_on_any_number_of_jobs(sim, tmp_pat
         rc, _, err = cli(capsys, "solve", sim["data"], "--out", tmp_path / "bad.h5", "--calib", sim["camchain"],
                          "--no-progress", *argv)
         assert rc == 2 and msg in err, err
+
+
+def test_gyro_errors_of_the_calibration_name_its_keys(sim):
+    """A ``T_cam_imu`` that is no rotation or a ``timeshift_cam_imu`` that is no finite number is an error of
+    the calibration naming the key (it named the MVSEC file, as if its IMU samples were wrong)."""
+    import argparse
+    import dataclasses
+
+    from cmax.mvsec import MvsecData
+    from eval.calibration import find_camchain, read_camera
+    from scripts.cli import CliError, _gyro_rotation
+
+    calib = read_camera(find_camchain(sim["calib_dir"]), "cam0")
+    args = argparse.Namespace(events=sim["data"], rectify=False, gyro_bias=None)
+    cases = (({"T_cam_imu": (2 * np.eye(4)).tolist()},
+              "--calib: cam0.T_cam_imu is no rotation: rotation: expected a (3, 3) rotation matrix"),
+             ({"timeshift_cam_imu": "abc"}, "--calib: cam0.timeshift_cam_imu must be a finite number of seconds, "
+                                            "got 'abc'"),
+             ({"timeshift_cam_imu": [1, 2]}, "cam0.timeshift_cam_imu must be a finite number of seconds, got [1, 2]"),
+             ({"timeshift_cam_imu": float("nan")}, "cam0.timeshift_cam_imu must be a finite number of seconds"))
+    with MvsecData(sim["data"]) as source:
+        for extras, message in cases:
+            bad = dataclasses.replace(calib, extras={**calib.extras, **extras})
+            with pytest.raises(CliError) as info:
+                _gyro_rotation(args, source, bad, "left")
+            assert message in str(info.value) and str(sim["data"]) not in str(info.value), info.value
+
+
+def test_gyro_errors_of_the_imu_name_the_file_and_its_keys(sim, tmp_path, capsys):
+    """IMU samples ``--gyro`` cannot use are an error naming the file and the IMU's keys, with plain numbers
+    (the times were printed as ``np.float64(...)``), before any window is solved."""
+    def duplicate(f):
+        ts = f["davis/left/imu_ts"][:]
+        ts[11] = ts[10]
+        del f["davis/left/imu_ts"]
+        f["davis/left/imu_ts"] = ts
+
+    data = _copy_with(sim["data"], tmp_path / "dup_data.hdf5", duplicate)
+    out = tmp_path / "r.h5"
+    rc, _, err = cli(capsys, "solve", data, "--out", out, "--calib", sim["calib_dir"], "--no-progress", "--method",
+                     "egomotion", "--gyro")
+    assert rc == 2 and f"cmax: error: --gyro: {data}: davis/left/imu, imu_ts: ts: times must increase strictly " \
+                       "(ts[10] = " in err and "np.float64" not in err, err
+    assert not out.exists() and not (tmp_path / "r.h5.parts").exists()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import h5py
@@ -121,6 +122,43 @@ def test_an_imu_that_starts_still(tmp_path, capsys):
     assert f"  gyroscope_noise_density: {float(np.deg2rad(0.005))!r}" in out and "  update_rate: 1000.0" in out
 
 
+def test_an_imu_with_bad_samples(tmp_path, capsys):
+    """An IMU whose times hold NaN, go back or jump far is described (no still start: ``cmax solve --gyro``
+    refuses such samples), not an IndexError or MemoryError."""
+    rng = np.random.default_rng(0)
+    ts = 10.0 + np.arange(300) / 1000.0
+    for name, bad in (("nan", np.append(ts[:-1], np.nan)), ("back", ts[::-1]), ("gap", np.append(ts[:-1], 1e12))):
+        with h5py.File(tmp_path / f"{name}_data.hdf5", "w") as f:
+            f["davis/left/events"] = np.array([[1.0, 1.0, 10.0, 1.0], [2.0, 2.0, 10.2, -1.0]])
+            f["davis/left/imu"] = rng.normal(0.0, 1e-3, (ts.size, 6))
+            f["davis/left/imu_ts"] = bad
+        rc, out, err = cli(capsys, "--json", tmp_path / f"{name}_data.hdf5")
+        assert rc == 0 and "Traceback" not in err, err
+        assert json.loads(out)["cameras"]["left"]["imu_samples"] == ts.size
+        assert json.loads(out)["cameras"]["left"]["imu_still_start_s"] == (0.0 if name != "gap" else 0.3)
+
+
+@pytest.mark.parametrize(("key", "value", "message"), [
+    ("davis/left/events", np.arange(8.0), "davis/left/events: must have shape (N, 4) [x, y, t, p], got (8,)"),
+    ("davis/left/events", np.zeros((2, 3)), "davis/left/events: must have shape (N, 4) [x, y, t, p], got (2, 3)"),
+    ("davis/left/image_raw", np.zeros((2, 3), np.uint8), "davis/left/image_raw: must have shape (M, H, W), got (2, 3)"),
+    ("davis/left/image_raw_ts", 1.0, "davis/left/image_raw_ts: must have shape (M,), got ()"),
+    ("davis/left/pose_ts", 1.0, "davis/left/pose_ts: must have shape (M,), got ()"),
+])
+def test_mvsec_files_of_another_shape(tmp_path, capsys, key, value, message):
+    """A data or ground-truth file whose datasets have another shape is an error naming the file, the key and
+    the shape (it was an IndexError, or an error naming neither)."""
+    path = tmp_path / "odd_data.hdf5"
+    with h5py.File(path, "w") as f:
+        if key == "davis/left/pose_ts":
+            f["davis/left/pose"] = np.zeros((3, 4, 4))
+        elif key != "davis/left/events":
+            f["davis/left/events"] = np.array([[1.0, 1.0, 10.0, 1.0], [2.0, 2.0, 10.2, -1.0]])
+        f[key] = value
+    rc, out, err = cli(capsys, path)
+    assert rc == 2 and out == "" and err == f"cmax: error: {path}: {message}\n", err
+
+
 def test_paths_it_does_not_know(files, tmp_path, capsys):
     rc, out, err = cli(capsys, tmp_path / "missing.h5", files["gt"])
     assert rc == 2 and "missing.h5: no such file or folder" in err
@@ -139,9 +177,25 @@ def test_paths_it_does_not_know(files, tmp_path, capsys):
     (tmp_path / "ev" / "metrics.json").write_text("[1, 2]")
     rc, _, err = cli(capsys, tmp_path / "ev")
     assert rc == 2 and "metrics.json: not an evaluation (a JSON list, not an object)" in err
+    for key, value, kind in (("sequence_metrics", [1, 2], "list"), ("files", "pred.h5", "str")):
+        (tmp_path / "ev" / "metrics.json").write_text(json.dumps({"method": "m", key: value}))
+        rc, out, err = cli(capsys, tmp_path / "ev")
+        assert rc == 2 and out == "" and err == (f"cmax: error: {tmp_path / 'ev' / 'metrics.json'}: not an evaluation "
+                                                 f"({key} is a JSON {kind}, not an object)\n"), err
     (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
     rc, _, err = cli(capsys, tmp_path / "bad.pt")
     assert rc == 2 and "bad.pt: not a torch checkpoint (torch.save's zip archive); it is a file starting" in err
+
+
+@pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="named pipes")
+def test_a_named_pipe_is_named_not_read(tmp_path, capsys):
+    """A named pipe (of any suffix) is said not to be a regular file; opening it waited for a writer."""
+    for name in ("pipe.h5", "pipe.npz"):
+        os.mkfifo(tmp_path / name)
+    rc, out, err = cli(capsys, tmp_path / "pipe.h5", tmp_path / "pipe.npz")
+    assert rc == 2 and out == ""
+    assert err.splitlines() == [f"cmax: error: {tmp_path / n}: not a regular file or folder" for n in ("pipe.h5",
+                                                                                                         "pipe.npz")]
 
 
 def test_training_run_folder(tmp_path, capsys):
