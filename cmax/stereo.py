@@ -431,8 +431,8 @@ class StereoEgomotionSolver:
         if not float(t0_s) <= ref <= float(t1_s):
             raise ValueError(f"reference_t0_s {reference_t0_s!r} is outside the window [{t0_s!r}, {t1_s!r}]")
         # a window the stereo step flags keeps its monocular depth apart from the file's metric one
-        mono = replace(self.mono.solve(events, t0_s, t1_s, previous=previous),
-                       relative_depth_key="relative_inverse_depth")
+        warm = {} if previous is None else {"previous": previous}  # (a monocular solver without a warm start)
+        mono = replace(self.mono.solve(events, t0_s, t1_s, **warm), relative_depth_key="relative_inverse_depth")
         static = mono.status == "no_motion" and self.depth_method == "matching" and self.static_depth
         if mono.status != "ok" and not static:
             return mono

@@ -19,6 +19,8 @@ stereo: metric, 1/m, from the right camera of the same MVSEC file), which ``cmax
 ``--rectify`` solves on events rectified with the calibration folder's maps, the dense outputs on the
 raw grid (:mod:`cmax.rectified`);
 ``--rigid-init flow|sweep`` picks the start of the 6-DoF solve (:class:`cmax.egomotion.EgomotionConfig`);
+``--warm-start [L]`` also starts each window from the previous one's answer, in chains of L windows
+(``EgomotionConfig.warm_chain``; :mod:`cmax.driver` runs each chain in order in one process);
 ``--stereo-depth matching|scale`` how stereo-egomotion makes depth and speed metric (:mod:`cmax.stereo`);
 ``--stereo-right-weight W`` the right window's weight in its motion refinement (default 1; 0: left only);
 ``--no-static-depth`` leaves its windows without motion without depth (default: ``no_motion_depth``);
