@@ -230,6 +230,9 @@ class TrainConfig:
         if self.teacher_files is not None:
             convert("teacher_files", _paths, "a list of paths")
         convert("betas", lambda v: tuple(float(b) for b in v), "two numbers")
+        for name in ("val_data", "val_gt"):  # (stored as text: config.json and the checkpoint hold it)
+            if isinstance(getattr(self, name), os.PathLike):
+                setattr(self, name, os.fspath(getattr(self, name)))
         if self.max_flow_px_per_bin is not None:
             convert("max_flow_px_per_bin", _number, "a number > 0 or omitted")
         self.validate()
@@ -249,7 +252,7 @@ class TrainConfig:
             bad("num_bins", "must be >= 2")
         if len(self.crop) != 2 or min(self.crop) < 16 or self.crop[0] % 16 or self.crop[1] % 16:
             bad("crop", "must be (H, W), positive multiples of 16 (the network's input)")
-        if self.width not in WIDTHS:
+        if not isinstance(self.width, str) or self.width not in WIDTHS:  # (a list is unhashable: no TypeError)
             bad("width", f"must be one of {sorted(WIDTHS)}")
         if self.camera not in ("left", "right"):
             bad("camera", "must be 'left' or 'right'")
@@ -260,8 +263,8 @@ class TrainConfig:
             bad("canvas_margin_px", "must be a non-negative integer")
         if self.backend not in ("auto", "numba", "torch"):
             bad("backend", "must be 'auto', 'numba' or 'torch'")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            bad("seed", "must be a non-negative integer")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed < 2 ** 32:
+            bad("seed", "must be an integer in [0, 2**32) (numpy's global seed takes no more)")
         if isinstance(self.num_workers, bool) or not isinstance(self.num_workers, int) or self.num_workers < 0:
             bad("num_workers", "must be a non-negative integer")
         if self.threads is not None and (isinstance(self.threads, bool) or not isinstance(self.threads, int)
@@ -287,6 +290,9 @@ class TrainConfig:
             bad("betas", "must be two numbers in [0, 1)")
         if self.max_flow_px_per_bin is not None and not float(self.max_flow_px_per_bin) > 0:
             bad("max_flow_px_per_bin", "must be > 0 or omitted")
+        for name in ("val_data", "val_gt"):
+            if getattr(self, name) is not None and not isinstance(getattr(self, name), str):
+                bad(name, "must be a path (string) or omitted")
         if (self.val_data is None) != (self.val_gt is None):
             bad("val_data" if self.val_gt is not None else "val_gt", "val_data and val_gt go together")
         if isinstance(self.val_dt, bool) or not isinstance(self.val_dt, int) or self.val_dt < 1:

@@ -339,6 +339,22 @@ def test_config_from_toml(tmp_path):
         TrainConfig(width="huge")
 
 
+def test_config_values_of_the_wrong_type_or_range_are_named(tmp_path):
+    """Not a TypeError of the check itself, a bare path error later, or numpy's unnamed seed limit."""
+    path = tmp_path / "cfg.toml"
+    for bad, why in (("width = [1]", r"TrainConfig.width = \[1\]: must be one of"),
+                     ("seed = 4294967296", r"TrainConfig.seed = 4294967296: must be an integer in \[0, 2\*\*32\)"),
+                     ("val_data = 5\nval_gt = 6", "TrainConfig.val_data = 5: must be a path"),
+                     ('val_data = "d.hdf5"\nval_gt = 6', "TrainConfig.val_gt = 6: must be a path")):
+        path.write_text(bad + "\n")
+        with pytest.raises(ValueError, match=why):
+            TrainConfig.from_toml(path)
+    assert TrainConfig(seed=2 ** 32 - 1).seed == 2 ** 32 - 1
+    # a path object is kept as text, as config.json and the checkpoint store it
+    c = TrainConfig(val_data=tmp_path / "d.hdf5", val_gt=tmp_path / "g.hdf5")
+    assert (c.val_data, c.val_gt) == (str(tmp_path / "d.hdf5"), str(tmp_path / "g.hdf5"))
+
+
 def test_torn_metrics_row_and_disk_full_keep_the_run_consistent(straight, sim_file, tmp_path, monkeypatch):
     _, run = straight
     copy = tmp_path / "run"
