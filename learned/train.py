@@ -72,6 +72,7 @@ import errno
 import hashlib
 import json
 import math
+import operator
 import os
 import pickle
 import random
@@ -226,7 +227,8 @@ class TrainConfig:
             except (TypeError, ValueError):
                 raise ValueError(f"{type(self).__name__}.{name} = {value!r}: must be {expected}") from None
 
-        convert("crop", lambda v: tuple(int(c) for c in v), "(H, W), two integers")  # TOML gives lists
+        # TOML gives lists; operator.index, not int: a crop of 32.5 or "32" px is refused, not truncated
+        convert("crop", lambda v: tuple(operator.index(c) for c in v), "(H, W), two integers")
         if self.teacher_files is not None:
             convert("teacher_files", _paths, "a list of paths")
         convert("betas", lambda v: tuple(float(b) for b in v), "two numbers")
@@ -254,6 +256,9 @@ class TrainConfig:
             bad("crop", "must be (H, W), positive multiples of 16 (the network's input)")
         if not isinstance(self.width, str) or self.width not in WIDTHS:  # (a list is unhashable: no TypeError)
             bad("width", f"must be one of {sorted(WIDTHS)}")
+        for name in ("random_crop", "random_start", "random_flip"):  # (the text "no" would count as true)
+            if not isinstance(getattr(self, name), bool):
+                bad(name, "must be true or false")
         if self.camera not in ("left", "right"):
             bad("camera", "must be 'left' or 'right'")
         if self.loss_normalize not in ("touched", "soft", "none", "zero_flow"):
@@ -288,8 +293,9 @@ class TrainConfig:
             bad("lr_decay", "must be in (0, 1]")
         if len(self.betas) != 2 or not all(0 <= b < 1 for b in self.betas):
             bad("betas", "must be two numbers in [0, 1)")
-        if self.max_flow_px_per_bin is not None and not float(self.max_flow_px_per_bin) > 0:
-            bad("max_flow_px_per_bin", "must be > 0 or omitted")
+        if self.max_flow_px_per_bin is not None and not (math.isfinite(self.max_flow_px_per_bin)
+                                                         and self.max_flow_px_per_bin > 0):
+            bad("max_flow_px_per_bin", "must be a finite number > 0 or omitted (omitted: a linear head)")
         for name in ("val_data", "val_gt"):
             if getattr(self, name) is not None and not isinstance(getattr(self, name), str):
                 bad(name, "must be a path (string) or omitted")

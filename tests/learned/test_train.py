@@ -355,6 +355,25 @@ def test_config_values_of_the_wrong_type_or_range_are_named(tmp_path):
     assert (c.val_data, c.val_gt) == (str(tmp_path / "d.hdf5"), str(tmp_path / "g.hdf5"))
 
 
+def test_config_values_that_would_be_misread_are_refused(tmp_path):
+    """A fractional or textual crop was truncated / converted, the text "no" for a switch counted as true, and
+    an infinite flow bound passed the check to give a NaN loss at step 1."""
+    path = tmp_path / "cfg.toml"
+    for bad, why in (("crop = [32.5, 64]", r"TrainConfig.crop = \[32.5, 64\]: must be \(H, W\), two integers"),
+                     ('crop = ["32", "64"]', r"TrainConfig.crop = \['32', '64'\]: must be \(H, W\), two integers"),
+                     ('random_crop = "no"', "TrainConfig.random_crop = 'no': must be true or false"),
+                     ("random_start = 0", "TrainConfig.random_start = 0: must be true or false"),
+                     ('random_flip = "false"', "TrainConfig.random_flip = 'false': must be true or false"),
+                     ("max_flow_px_per_bin = inf", "TrainConfig.max_flow_px_per_bin = inf: must be a finite number")):
+        path.write_text(bad + "\n")
+        with pytest.raises(ValueError, match=why):
+            TrainConfig.from_toml(path)
+    path.write_text("crop = [32, 64]\nrandom_crop = false\nmax_flow_px_per_bin = 2.5\n")
+    c = TrainConfig.from_toml(path)
+    assert (c.crop, c.random_crop, c.max_flow_px_per_bin) == ((32, 64), False, 2.5)
+    assert TrainConfig(crop=np.array([32, 64])).crop == (32, 64)  # numpy integers are integers
+
+
 def test_torn_metrics_row_and_disk_full_keep_the_run_consistent(straight, sim_file, tmp_path, monkeypatch):
     _, run = straight
     copy = tmp_path / "run"
