@@ -678,6 +678,11 @@ def train(config: TrainConfig, data_files: str | os.PathLike | Sequence[str | os
     if config.teacher_weight > 0 and not config.teacher_files:
         raise ValueError("TrainConfig.teacher_weight > 0 needs teacher_files: one result file of `cmax solve DATA "
                          "--window-events num_events` per data file (cmax train --teacher)")
+    for name in ("val_data", "val_gt"):  # (else found missing only after the first checkpoint_every steps)
+        path = getattr(config, name)
+        if path is not None and not Path(path).is_file():
+            raise FileNotFoundError(f"TrainConfig.{name} = {path!r}: no such file (the validation sequence's "
+                                    f"{'*_data.hdf5' if name == 'val_data' else '*_gt.hdf5'}; cmax train --val)")
     if arch.get("model", "flow") != "flow":
         raise TypeError(f"train() trains the flow network; a {type(config).__name__} goes to "
                         "learned.train_egodepth.train_egodepth")

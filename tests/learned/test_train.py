@@ -433,6 +433,18 @@ def test_validation_aee_after_every_checkpoint(sim_file, tmp_path, capsys):
         dataclasses.replace(CFG, val_data=str(sim_file))
 
 
+def test_missing_validation_files_are_named_before_training(sim_file, tmp_path):
+    """Not found only by the first validation, after checkpoint_every steps of training, as a bare path."""
+    gt = sim_file.with_name(sim_file.name.replace("_data.hdf5", "_gt.hdf5"))
+    for data, truth, key in ((tmp_path / "no_data.hdf5", gt, "val_data"),
+                             (sim_file, tmp_path / "no_gt.hdf5", "val_gt")):
+        cfg = dataclasses.replace(CFG, steps=2, checkpoint_every=1, val_data=str(data), val_gt=str(truth))
+        missing = data if key == "val_data" else truth
+        with pytest.raises(FileNotFoundError, match=f"TrainConfig.{key} = '{missing}': no such file"):
+            train(cfg, sim_file, tmp_path / "run", progress=False)
+        assert not (tmp_path / "run").exists()
+
+
 def test_dataloader_workers_and_progress_bar_give_the_same_run(straight, sim_file, tmp_path, capsys):
     summary, _ = straight
     s = train(dataclasses.replace(CFG, num_workers=2), sim_file, tmp_path, progress=True)
