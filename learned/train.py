@@ -873,6 +873,9 @@ def _run_training(config, run_dir: Path, ckpt: dict | None, model: torch.nn.Modu
 
     def checkpoint() -> None:
         _save_checkpoint(ckpt_path, state())
+        validate_checkpoint()
+
+    def validate_checkpoint() -> None:
         if validate is None:
             return
         if step in val_steps:  # already validated (the final checkpoint right after a periodic one)
@@ -921,6 +924,10 @@ def _run_training(config, run_dir: Path, ckpt: dict | None, model: torch.nn.Modu
                    and signal.getsignal(signal.SIGINT) is not signal.SIG_IGN)
     previous = signal.signal(signal.SIGINT, ask_to_stop) if main_thread else None
     try:
+        if resume and 0 < step < config.steps and step % config.checkpoint_every == 0:
+            # a periodic checkpoint whose validation never ran (a Ctrl-C during that step, or the validation
+            # failed): its row, before training on (the last step's comes with the final checkpoint)
+            validate_checkpoint()
         model.train()
         batches = _RunBatches(len(dataset), config.seed, epoch, position, config.steps - step, config.batch_size,
                               batches_per_epoch, rank, world)

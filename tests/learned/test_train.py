@@ -433,6 +433,36 @@ def test_validation_aee_after_every_checkpoint(sim_file, tmp_path, capsys):
         dataclasses.replace(CFG, val_data=str(sim_file))
 
 
+def test_a_resume_validates_a_periodic_checkpoint_whose_validation_did_not_run(sim_file, tmp_path, monkeypatch):
+    """A Ctrl-C during a step that ends on checkpoint_every writes that checkpoint but not its validation; the
+    resume adds the missing row instead of leaving validation.csv without it."""
+    gt = sim_file.with_name(sim_file.name.replace("_data.hdf5", "_gt.hdf5"))
+    cfg = dataclasses.replace(CFG, steps=4, checkpoint_every=2, val_data=str(sim_file), val_gt=str(gt),
+                              val_num_events=500)
+    straight = train(cfg, sim_file, tmp_path / "straight", progress=False)
+    assert [v["step"] for v in straight["validation"]] == [2, 4]
+
+    def ctrl_c(out):
+        os.kill(os.getpid(), signal.SIGINT)  # in the middle of step 2, the step of the first checkpoint
+        return out
+
+    real = _hook_loss(monkeypatch, 2, ctrl_c)
+    outer = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            train(cfg, sim_file, tmp_path / "run", progress=False)
+    finally:
+        signal.signal(signal.SIGINT, outer)
+    assert load_checkpoint(tmp_path / "run" / "checkpoint.pt")["step"] == 2
+    assert not (tmp_path / "run" / "validation.csv").exists()
+    monkeypatch.setattr(train_mod, "_loss_fn", real)
+    resumed = train(cfg, sim_file, tmp_path / "run", resume=True, progress=False)
+    assert resumed["validation"] == straight["validation"]
+    assert _rows(tmp_path / "run" / "metrics.csv") == _rows(tmp_path / "straight" / "metrics.csv")
+    with open(tmp_path / "run" / "validation.csv", newline="") as a, \
+            open(tmp_path / "straight" / "validation.csv", newline="") as b:
+        assert list(csv.reader(a)) == list(csv.reader(b))
+
 def test_missing_validation_files_are_named_before_training(sim_file, tmp_path):
     """Not found only by the first validation, after checkpoint_every steps of training, as a bare path."""
     gt = sim_file.with_name(sim_file.name.replace("_data.hdf5", "_gt.hdf5"))
