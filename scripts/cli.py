@@ -1120,7 +1120,9 @@ def _run_simulate(args) -> int:
 # -- train / predict (learned flow; torch is imported only by these commands) ---------------------------------
 
 def _add_train(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--data", required=True, nargs="+", metavar="FILE", help="MVSEC-format *_data.hdf5 file(s)")
+    # action="extend": a repeated option adds its files (argparse's default kept the last only, silently)
+    p.add_argument("--data", required=True, nargs="+", action="extend", metavar="FILE",
+                   help="MVSEC-format *_data.hdf5 file(s)")
     p.add_argument("--out", required=True, metavar="RUN_DIR", help="run folder (checkpoint.pt, metrics.csv)")
     p.add_argument("--config", default=None, metavar="cfg.toml",
                    help="TrainConfig fields (top level or a [train] table); default: the paper's defaults, or "
@@ -1133,7 +1135,7 @@ def _add_train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--calib", default=None, metavar="DIR_or_YAML",
                    help="--model egodepth: rectified stereo calibration (camchain .yaml or its folder, e.g. the "
                         "simulator's NAME_calib/); overrides the config's calib")
-    p.add_argument("--teacher", nargs="+", default=None, metavar="RESULT.h5",
+    p.add_argument("--teacher", nargs="+", action="extend", default=None, metavar="RESULT.h5",
                    help="one result file per --data file, no ground truth, for the config's teacher term "
                         "(teacher_weight, teacher_steps); overrides the config's teacher_files. --model flow: "
                         "`cmax solve DATA --window-events N` (the CMax solver's flows); --model egodepth: `cmax "

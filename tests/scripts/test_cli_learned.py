@@ -101,6 +101,28 @@ def test_train_resume_predict(sim, tmp_path, capsys):
     np.testing.assert_array_equal(read_result(pred).flow_px_per_s, r.flow_px_per_s)
 
 
+def test_a_repeated_data_or_teacher_option_adds_its_files(sim, tmp_path, capsys, monkeypatch):
+    """`--data A --data B` trained on B alone (argparse kept the last list, silently)."""
+    import learned.train
+
+    seen = {}
+
+    def fake(config, data, run_dir, **kwargs):
+        seen["data"], seen["teacher"] = list(data), list(config.teacher_files)
+        raise ValueError("stop here")
+
+    monkeypatch.setattr(learned.train, "train", fake)
+    cfg = tmp_path / "cfg.toml"
+    cfg.write_text(TOML + "teacher_weight = 1.0\nteacher_steps = 2\n")
+    other = tmp_path / "other_data.hdf5"
+    other.write_bytes(Path(sim["data"]).read_bytes())
+    rc, _, err = cli(capsys, "train", "--data", sim["data"], "--data", other, "--teacher", tmp_path / "t1.h5",
+                     "--teacher", tmp_path / "t2.h5", "--out", tmp_path / "run", "--config", cfg, "--no-progress")
+    assert rc == 2 and "stop here" in err
+    assert seen["data"] == [str(sim["data"]), str(other)]
+    assert seen["teacher"] == [str((tmp_path / "t1.h5").resolve()), str((tmp_path / "t2.h5").resolve())]
+
+
 def test_interrupt_messages_say_what_each_command_keeps(sim, tmp_path, capsys, monkeypatch):
     import learned.predict
     import learned.train
