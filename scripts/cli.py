@@ -1232,6 +1232,18 @@ def _run_train(args) -> int:
             if value is not None:
                 config = dataclasses.replace(config, **{name: resolve_paths(value) if isinstance(value, str)
                                                         else tuple(resolve_paths(value))})
+        if args.export is not None:  # the copy is written over its path after training: never over an input
+            inputs = [*args.data]
+            for name in PATH_FIELDS:
+                value = getattr(config, name, None)
+                inputs += [] if value is None else [value] if isinstance(value, str) else list(value)
+            export = Path(args.export).resolve()
+            for path in inputs:
+                if Path(path).resolve() == export:
+                    raise CliError(f"--export {args.export} is an input of the run ({path}); name a new file")
+            for name in ("metrics.csv", "validation.csv", "config.json"):  # (the run's own logs: the same)
+                if (Path(args.out) / name).resolve() == export:
+                    raise CliError(f"--export {args.export} is the run's own {name}; name a new file")
         if args.model == "flow":
             from learned.train import init_distributed_from_env
 

@@ -123,6 +123,26 @@ def test_a_repeated_data_or_teacher_option_adds_its_files(sim, tmp_path, capsys,
     assert seen["teacher"] == [str((tmp_path / "t1.h5").resolve()), str((tmp_path / "t2.h5").resolve())]
 
 
+def test_export_over_an_input_of_the_run_is_refused(sim, tmp_path, capsys):
+    """--export DATA wrote the weights-only copy over the training data after training."""
+    data = tmp_path / "sim_data.hdf5"
+    data.write_bytes(Path(sim["data"]).read_bytes())
+    before = data.read_bytes()
+    cfg = tmp_path / "cfg.toml"
+    cfg.write_text(TOML)
+    rc, _, err = cli(capsys, "train", "--data", data, "--out", tmp_path / "run", "--config", cfg, "--export", data,
+                     "--no-progress")
+    assert rc == 2 and f"--export {data} is an input of the run" in err
+    assert data.read_bytes() == before and not (tmp_path / "run").exists()
+    gt = Path(sim["gt"])  # an input named in the config (here --val) is one too
+    rc, _, err = cli(capsys, "train", "--data", data, "--out", tmp_path / "run", "--config", cfg, "--val", data, gt,
+                     "--export", gt, "--no-progress")
+    assert rc == 2 and f"--export {gt} is an input of the run" in err
+    rc, _, err = cli(capsys, "train", "--data", data, "--out", tmp_path / "run", "--config", cfg, "--export",
+                     tmp_path / "run" / "metrics.csv", "--no-progress")
+    assert rc == 2 and "is the run's own metrics.csv" in err
+
+
 def test_interrupt_messages_say_what_each_command_keeps(sim, tmp_path, capsys, monkeypatch):
     import learned.predict
     import learned.train
