@@ -1187,8 +1187,9 @@ def _run_train(args) -> int:
             config_cls, run, load = EgoDepthConfig, train_egodepth, load_egodepth_checkpoint
         else:
             config_cls, run, load = TrainConfig, train, load_checkpoint
+        own = None
         if args.resume and (Path(args.out) / CHECKPOINT_NAME).is_file():
-            load(Path(args.out) / CHECKPOINT_NAME)  # the other network's run is named as such (use --model ...)
+            own = load(Path(args.out) / CHECKPOINT_NAME)  # the other network's run is named as such (--model ...)
             if args.init is not None:
                 raise CliError("--init starts a new run from a checkpoint's weights; a resumed run continues from "
                                "its own checkpoint (drop --init, or start a new run folder)")
@@ -1201,6 +1202,10 @@ def _run_train(args) -> int:
             except (ValueError, TypeError) as exc:
                 raise CliError(f"{saved}: cannot read the run's config ({exc}); pass it again with --config "
                                "TOML") from exc
+        elif own is not None:  # config.json lost: the checkpoint holds the run's config too
+            print(f"cmax train: note: {saved} is missing; the run's config is taken from its checkpoint",
+                  file=sys.stderr)
+            config = config_cls.from_dict(own["config"])
         else:
             config = config_cls()
         if args.steps is not None:

@@ -143,6 +143,21 @@ def test_export_over_an_input_of_the_run_is_refused(sim, tmp_path, capsys):
     assert rc == 2 and "is the run's own metrics.csv" in err
 
 
+def test_a_resume_without_config_json_takes_the_checkpoints_config(sim, tmp_path, capsys):
+    """With config.json gone, the resume took the paper's defaults and was refused as another architecture
+    (num_bins 9 against the run's 5), though the checkpoint holds the run's config."""
+    cfg = tmp_path / "cfg.toml"
+    cfg.write_text(TOML)
+    run = tmp_path / "run"
+    rc, _, err = cli(capsys, "train", "--data", sim["data"], "--out", run, "--config", cfg, "--no-progress")
+    assert rc == 0, err
+    (run / "config.json").unlink()
+    rc, out, err = cli(capsys, "train", "--data", sim["data"], "--out", run, "--resume", "--steps", 3, "--no-progress")
+    assert rc == 0, err
+    assert "config.json is missing; the run's config is taken from its checkpoint" in err and "steps 2 -> 3" in out
+    assert (run / "config.json").is_file() and load_checkpoint(run / "checkpoint.pt")["config"]["num_bins"] == 5
+
+
 def test_interrupt_messages_say_what_each_command_keeps(sim, tmp_path, capsys, monkeypatch):
     import learned.predict
     import learned.train
