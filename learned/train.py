@@ -446,6 +446,12 @@ def load_checkpoint(path: str | os.PathLike, expected_format: str = CHECKPOINT_F
     for key in ("model", "arch", "config", "step"):
         if key not in ckpt:
             raise CheckpointError(f"{path}: checkpoint has no {key!r}")
+    for key in ("arch", "config"):  # (what prediction and resume read of them)
+        if not isinstance(ckpt[key], dict):
+            raise CheckpointError(f"{path}: checkpoint's {key!r} is not a table ({type(ckpt[key]).__name__})")
+    for key in ("num_events", "crop"):
+        if key not in ckpt["config"]:
+            raise CheckpointError(f"{path}: checkpoint's config has no {key!r}")
     return ckpt
 
 

@@ -267,6 +267,19 @@ def test_resume_without_checkpoint_and_bad_files(sim_file, tmp_path):
 
 
 
+def test_a_checkpoint_without_the_config_prediction_reads_is_named(straight, sim_file, tmp_path):
+    """A checkpoint of the right format whose config lacks 'crop' gave predict's KeyError: 'crop'."""
+    from learned.predict import predict
+
+    _, run = straight
+    ckpt = load_checkpoint(run / "checkpoint.pt")
+    for key, broken in (("crop", {**ckpt, "config": {k: v for k, v in ckpt["config"].items() if k != "crop"}}),
+                        ("config", {**ckpt, "config": None})):
+        torch.save(broken, tmp_path / "broken.pt")
+        with pytest.raises(CheckpointError, match=f"broken.pt: checkpoint's (config has no )?'{key}'"):
+            predict(tmp_path / "broken.pt", sim_file, 1, tmp_path / "p.h5", progress=False)
+
+
 class _RunsCode:
     """A pickled object that runs a command as it is loaded (what a plain pickle of a checkpoint allows)."""
 
