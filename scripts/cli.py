@@ -1310,6 +1310,9 @@ def _run_predict(args) -> int:
         raise CliError(f"--num-events must be >= 2, got {args.num_events}")
     if args.frame_step < 1:
         raise CliError(f"--frame-step must be >= 1, got {args.frame_step}")
+    for option, value in (("--num-events", args.num_events), ("--frame-step", args.frame_step)):
+        if value is not None and value >= 2 ** 63:  # (the result file's attributes are 64-bit integers)
+            raise CliError(f"{option} {value}: must be below 2**63")
     if args.model == "flow" and args.calib is not None:
         raise CliError("--calib applies to --model egodepth")
     if args.model == "flow" and args.rectify is not None:

@@ -197,3 +197,9 @@ def test_cli_predict_frame_step(setup, tmp_path, capsys):
     assert main(["predict", "--checkpoint", str(ckpt), "--data", str(paths["data"]), "--dt", "1", "--out",
                  str(tmp_path / "bad.h5"), "--frame-step", "0", "--no-progress"]) == 2
     assert "--frame-step must be >= 1, got 0" in capsys.readouterr().err
+    # beyond the result file's 64-bit attributes: named, not h5py's traceback (object dtype) after the windows ran
+    for option in ("--frame-step", "--num-events"):
+        assert main(["predict", "--checkpoint", str(ckpt), "--data", str(paths["data"]), "--dt", "1", "--out",
+                     str(tmp_path / "big.h5"), option, str(10 ** 20), "--no-progress"]) == 2
+        assert f"{option} {10 ** 20}: must be below 2**63" in capsys.readouterr().err
+        assert not (tmp_path / "big.h5").exists()
