@@ -635,9 +635,17 @@ def check_device(device: str) -> None:
         dev = torch.device(device)
     except (RuntimeError, TypeError) as exc:
         raise ValueError(f"device {device!r} is not a torch device ({exc})") from exc
+    if dev.type not in ("cpu", "cuda", "mps"):  # (a "meta" device trained nothing and failed in torch's words)
+        raise ValueError(f"TrainConfig.device = {device!r}: must be \"cpu\", \"cuda\" (\"cuda:N\": GPU N) or \"mps\"")
+    if dev.type == "mps" and not torch.backends.mps.is_available():
+        raise ValueError(f"device {device!r}: this torch ({torch.__version__}) has no MPS device here; "
+                         "use device = \"cpu\"")
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise ValueError(f"device {device!r}: this torch ({torch.__version__}) has no CUDA device here; "
                          "use device = \"cpu\"")
+    if dev.type == "cuda" and dev.index is not None and dev.index >= torch.cuda.device_count():
+        raise ValueError(f"device {device!r}: this machine has {torch.cuda.device_count()} CUDA device(s), "
+                         f"cuda:0 to cuda:{torch.cuda.device_count() - 1}")
 
 
 def _ignore_sigint(_worker_id: int) -> None:

@@ -230,6 +230,17 @@ def test_resume_refuses_other_data_and_exports_and_takes_paths_as_files(straight
         train(dataclasses.replace(CFG, steps=7), sim_file, copy, resume=True, progress=False)
 
 
+def test_a_device_other_than_cpu_or_an_existing_gpu_is_named(sim_file, tmp_path, monkeypatch):
+    """device = "meta" ran and failed in torch's words ("Tensor.item() cannot be called on meta tensors")."""
+    with pytest.raises(ValueError, match="TrainConfig.device = 'meta': must be \"cpu\", \"cuda\""):
+        train(dataclasses.replace(CFG, device="meta"), sim_file, tmp_path / "m", progress=False)
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)  # a machine of two GPUs, asked for a third
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
+    with pytest.raises(ValueError, match="device 'cuda:2': this machine has 2 CUDA device"):
+        train(dataclasses.replace(CFG, device="cuda:2"), sim_file, tmp_path / "m", progress=False)
+    assert not (tmp_path / "m").exists()
+
+
 def test_stale_temporaries_are_removed_and_cuda_needs_a_device(straight, sim_file, tmp_path):
     _, run = straight
     copy = tmp_path / "run"
