@@ -360,6 +360,12 @@ def train_egodepth(config: EgoDepthConfig, data_files: str | os.PathLike | Seque
                                            teacher_files=config.teacher_files if teachers else None)
     except CameraError as exc:
         raise CameraError(f"calibration {camchain}: {exc}") from exc
+    if config.pose_teacher_weight > 0:  # (else pose_teacher_loss's KeyError at the first step)
+        for tpath, motion in zip(dataset.teacher_files, dataset._teacher_motion, strict=True):
+            if motion is None:
+                raise ValueError(f"EgoDepthConfig.pose_teacher_weight > 0: teacher file {tpath} holds no motion "
+                                 "('angular_velocity_rad_per_s' and 'linear_velocity'); a translation teacher is a "
+                                 "`cmax solve DATA --method stereo-egomotion` result, which writes both")
     model = build_egodepth_model(arch, seed=config.seed)
     _initialise(model, config, arch, fresh=ckpt is None)
     model = model.to(device)

@@ -183,6 +183,23 @@ def test_pose_teacher_term_is_logged_and_weighted_while_it_lasts(seq, cfg, tmp_p
                        tmp_path / "x", progress=False)
 
 
+def test_a_pose_teacher_file_without_motion_is_named_before_training(seq, cfg, tmp_path):
+    """It gave pose_teacher_loss's KeyError (a traceback in cmax train) at the first step."""
+    from cmax.result_file import read_result, write_result
+
+    teacher, _, _ = depth_teacher_file(seq, tmp_path, BASE["num_events"])
+    r = read_result(teacher)
+    still = write_result(tmp_path / "depth_only.h5", dataclasses.replace(r, extras={
+        k: v for k, v in r.extras.items() if k not in ("angular_velocity_rad_per_s", "linear_velocity")}))
+    c = dataclasses.replace(cfg, steps=1, teacher_files=(str(still),), pose_teacher_weight=1.0, teacher_steps=2)
+    with pytest.raises(ValueError, match="pose_teacher_weight > 0: teacher file .*depth_only.h5 holds no motion"):
+        train_egodepth(c, seq["data"], tmp_path / "run", progress=False)
+    assert not (tmp_path / "run").exists()
+    # the depth teacher alone needs no motion
+    c = dataclasses.replace(c, pose_teacher_weight=0.0, teacher_weight=1.0)
+    assert train_egodepth(c, seq["data"], tmp_path / "depth", progress=False)["steps"] == 1
+
+
 def test_a_pose_stage_from_a_checkpoint_trains_the_pose_head_only(straight, seq, cfg, tmp_path):
     _, run = straight
     init = load_egodepth_checkpoint(run / "checkpoint.pt")["model"]
