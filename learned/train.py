@@ -353,6 +353,8 @@ class TrainConfig:
             values = tomllib.loads(path.read_text(encoding="utf-8"))
         except tomllib.TOMLDecodeError as exc:
             raise ValueError(f"{path}: not valid TOML: {exc}") from exc
+        except UnicodeDecodeError as exc:  # (a checkpoint or data file given as the config)
+            raise ValueError(f"{path}: not a TOML text file (not UTF-8: {exc.reason} at byte {exc.start})") from exc
         if "train" in values:
             if set(values) != {"train"}:
                 raise ValueError(f"{path}: put every setting in the [train] table (found also "

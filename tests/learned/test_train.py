@@ -359,6 +359,9 @@ def test_config_from_toml(tmp_path):
     path.write_text("lr = [\n")
     with pytest.raises(ValueError, match="not valid TOML"):
         TrainConfig.from_toml(path)
+    path.write_bytes(b"PK\x03\x04\x80\x81 a checkpoint given as the config")  # named, not the codec's bare words
+    with pytest.raises(ValueError, match="cfg.toml: not a TOML text file \\(not UTF-8"):
+        TrainConfig.from_toml(path)
     with pytest.raises(ValueError, match="width"):
         TrainConfig(width="huge")
 
