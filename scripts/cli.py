@@ -1178,6 +1178,8 @@ def _run_train(args) -> int:
     if args.model == "flow" and (args.calib is not None or args.init is not None):
         raise CliError(("--calib" if args.calib is not None else "--init") + " applies to --model egodepth")
     for path in args.data:  # (said here, not by the dataset class a CLI user does not know)
+        if Path(path).is_dir():
+            raise CliError(f"--data {path} is a folder; name its *_data.hdf5 file(s)")
         if not Path(path).is_file():
             raise CliError(f"--data {path}: no such file")
     try:

@@ -218,6 +218,9 @@ def test_bad_input(sim, tmp_path, capsys):
         rc, _, err = cli(capsys, "train", "--model", model, "--data", tmp_path / "missing.hdf5", "--out",
                          tmp_path / "r3", "--steps", 1, "--no-progress")
         assert rc == 2 and err.strip() == f"cmax: error: --data {tmp_path / 'missing.hdf5'}: no such file"
+        rc, _, err = cli(capsys, "train", "--model", model, "--data", tmp_path, "--out", tmp_path / "r3", "--steps", 1,
+                         "--no-progress")  # a folder is not said to be missing
+        assert rc == 2 and err.strip() == f"cmax: error: --data {tmp_path} is a folder; name its *_data.hdf5 file(s)"
     # --teacher with the config's teacher_weight at its default 0 would be silently unused
     cfg.write_text(TOML)
     rc, _, err = cli(capsys, "train", "--data", sim["data"], "--out", tmp_path / "r4", "--config", cfg,
