@@ -392,7 +392,10 @@ def _initialise(model: EgoDepthNet, config: EgoDepthConfig, arch: dict, fresh: b
     ``config.seed``); on resume the run's own checkpoint holds every weight. With ``train_only_pose``
     every weight outside the pose head is frozen (on resume too)."""
     if fresh and config.init_checkpoint is not None:
-        init = load_egodepth_checkpoint(config.init_checkpoint)
+        try:
+            init = load_egodepth_checkpoint(config.init_checkpoint)
+        except CheckpointError as exc:  # (a bare "PATH: no such checkpoint" did not say which setting gave it)
+            raise CheckpointError(f"EgoDepthConfig.init_checkpoint (cmax train --init): {exc}") from exc
         if init["arch"] != arch:
             raise CheckpointError(f"{config.init_checkpoint}: init_checkpoint is of another architecture "
                                   f"{init['arch']}, the config gives {arch}")

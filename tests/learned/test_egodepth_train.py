@@ -227,6 +227,11 @@ def test_a_pose_stage_from_a_checkpoint_trains_the_pose_head_only(straight, seq,
     other = dataclasses.replace(cfg, steps=1, width="half", init_checkpoint=str(run / "checkpoint.pt"))
     with pytest.raises(CheckpointError, match="init_checkpoint is of another architecture"):
         train_egodepth(other, seq["data"], tmp_path / "d", progress=False)
+    # a missing init checkpoint is named as the setting that gave it, not only as "PATH: no such checkpoint"
+    gone = dataclasses.replace(cfg, steps=1, init_checkpoint=str(tmp_path / "gone.pt"))
+    with pytest.raises(CheckpointError,
+                       match=r"EgoDepthConfig.init_checkpoint \(cmax train --init\): .*gone.pt: no such"):
+        train_egodepth(gone, seq["data"], tmp_path / "e", progress=False)
     with pytest.raises(ValueError, match="EgoDepthConfig.train_only_pose"):
         EgoDepthConfig(train_only_pose=1)
 
