@@ -758,14 +758,16 @@ def init_distributed_from_env(device: str = "cpu") -> bool:
     return True
 
 
-def tensorboard_writer(folder: Path):
+def tensorboard_writer(folder: Path, purge_step: int | None = None):
     """A ``torch.utils.tensorboard.SummaryWriter`` logging into ``folder`` when the ``tensorboard`` package
-    is installed (every loss term, the learning rate, per step, beside ``metrics.csv``), else None."""
+    is installed (every loss term, the learning rate, per step, beside ``metrics.csv``), else None.
+    ``purge_step``: the events of that step and later, logged before (by the run a resume continues, past
+    its checkpoint), are hidden, as ``metrics.csv`` drops its rows after the checkpoint's step."""
     try:
         from torch.utils.tensorboard import SummaryWriter
     except ImportError:  # tensorboard not installed: metrics.csv only
         return None
-    return SummaryWriter(log_dir=str(folder))
+    return SummaryWriter(log_dir=str(folder), purge_step=purge_step)
 
 
 def check_resume(run_dir: Path, resume: bool, arch: dict, config, checkpoint_format: str,
@@ -921,7 +923,8 @@ def _run_training(config, run_dir: Path, ckpt: dict | None, model: torch.nn.Modu
                unit="step", dynamic_ncols=True)
     fh = metrics_path.open("a", newline="", encoding="utf-8")
     writer = csv.writer(fh)
-    board = tensorboard_writer(run_dir / "tensorboard")
+    # (step + 1: the first step this call logs; a fresh run's 1 hides a stale log's, as its metrics.csv goes)
+    board = tensorboard_writer(run_dir / "tensorboard", purge_step=step + 1)
     if header is not None:
         loss_keys = header[4:-1]
     # Ctrl-C: the step under way finishes, a checkpoint of it is written (resumable exactly, as the

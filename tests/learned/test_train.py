@@ -613,10 +613,12 @@ def test_tensorboard_scalars_when_installed(sim_file, tmp_path, monkeypatch):
     import types
 
     logged = []
+    purges = []
 
     class FakeWriter:
-        def __init__(self, log_dir):
+        def __init__(self, log_dir, purge_step=None):
             self.log_dir = log_dir
+            purges.append(purge_step)
 
         def add_scalar(self, tag, value, step):
             logged.append((tag, float(value), int(step)))
@@ -631,6 +633,10 @@ def test_tensorboard_scalars_when_installed(sim_file, tmp_path, monkeypatch):
     losses = [(v, s) for t, v, s in logged if t == "loss"]
     assert losses == [(pytest.approx(x), i + 1) for i, x in enumerate(summary["losses"])]
     assert {t for t, _, _ in logged} >= {"loss", "lr", "timestamp", "smooth", "closed"}
+    # a resume hides what the run logged past its checkpoint (it logs those steps again), as metrics.csv
+    # drops their rows; a fresh run hides a stale log's from step 1
+    train(dataclasses.replace(CFG, steps=3), sim_file, tmp_path, resume=True, progress=False)
+    assert purges == [1, 3]
     monkeypatch.delitem(sys.modules, "torch.utils.tensorboard")
     monkeypatch.setattr("builtins.__import__", _refusing_import("torch.utils.tensorboard"))
     assert train_mod.tensorboard_writer(tmp_path / "tb") is None
