@@ -72,10 +72,10 @@ def trajectory_from_result(result_path: str | os.PathLike, gt_path: str | os.Pat
             raise ValueError(f"{result_path}: {key}: missing key (a trajectory needs an egomotion result)")
         if res.extras[key].shape[1:] != (3,):
             raise ValueError(f"{result_path}: {key} has shape {res.extras[key].shape}, expected ({len(res)}, 3)")
-    gt = MvsecGT(gt_path)
-    if not gt.has("pose"):
-        raise ValueError(f"{gt_path}: davis/left/pose: missing key (the GT trajectory)")
-    pts, poses = gt.pose_ts, gt.poses()
+    with MvsecGT(gt_path) as gt:  # (the poses are all it reads: the file is closed again)
+        if not gt.has("pose"):
+            raise ValueError(f"{gt_path}: davis/left/pose: missing key (the GT trajectory)")
+        pts, poses = gt.pose_ts, gt.poses()
     if pts.size < 2:
         raise ValueError(f"{gt_path}: davis/left/pose holds {pts.size} poses (the GT trajectory needs two at least)")
     finite = checked_gt_poses(gt_path, pts, poses)
