@@ -988,7 +988,7 @@ def _evaluate_extras_and_draw(inp: _Inputs, metrics: dict, records: list, by_k: 
                 if name in d:
                     metrics[name] = d[name]
             metrics["depth_details"] = {**d["details"], "n_depth_only_windows": len(depth_only)}
-            if not any(name in d for name in ("depth", "depth_scale_aligned")):
+            if depth_ks and not any(name in d for name in ("depth", "depth_scale_aligned")):  # (no window: no note)
                 skipped = d["details"].get("skipped") or {}
                 _not_scored(metrics, f"the result's {depth_key} is not scored: none of its {len(depth_ks)} windows "
                                      "has a GT depth frame within half a depth interval of its start and events "
