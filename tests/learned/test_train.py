@@ -332,6 +332,14 @@ def test_a_checkpoint_that_would_run_code_is_not_loaded(tmp_path):
     assert not marker.exists()
 
 
+def _assert_refused(path, cases) -> None:
+    """Each ``(toml text, message pattern)`` of ``cases``, written to ``path``, is refused with that message."""
+    for bad, why in cases:
+        path.write_text(bad + "\n")
+        with pytest.raises(ValueError, match=why):
+            TrainConfig.from_toml(path)
+
+
 def test_config_from_toml(tmp_path):
     path = tmp_path / "cfg.toml"
     path.write_text('[train]\nnum_events = 600\ncrop = [32, 64]\nwidth = "half"\nlr = 2e-4\n')
@@ -345,13 +353,12 @@ def test_config_from_toml(tmp_path):
     with pytest.raises(ValueError, match=r"\['lambda_outside'\] \(settings of the egomotion \+ depth network: "
                                          r"cmax train --model egodepth\)"):
         TrainConfig.from_toml(path)
-    for bad, why in (("crop = 5", "TrainConfig.crop = 5: must be \\(H, W\\), two integers"),
-                     ('betas = 0.9', "TrainConfig.betas = 0.9: must be two numbers"),
-                     ('teacher_files = 5', "TrainConfig.teacher_files = 5: must be a list of paths"),
-                     ('max_flow_px_per_bin = "x"', "TrainConfig.max_flow_px_per_bin = 'x': must be a number")):
-        path.write_text(bad + "\n")
-        with pytest.raises(ValueError, match=why):
-            TrainConfig.from_toml(path)
+    _assert_refused(path, [
+        ("crop = 5", "TrainConfig.crop = 5: must be \\(H, W\\), two integers"),
+        ('betas = 0.9', "TrainConfig.betas = 0.9: must be two numbers"),
+        ('teacher_files = 5', "TrainConfig.teacher_files = 5: must be a list of paths"),
+        ('max_flow_px_per_bin = "x"', "TrainConfig.max_flow_px_per_bin = 'x': must be a number"),
+    ])
     assert TrainConfig(teacher_files="one.h5").teacher_files == ("one.h5",)
     path.write_text("crop = [30, 64]\n")
     with pytest.raises(ValueError, match="multiples of 16"):
@@ -369,13 +376,12 @@ def test_config_from_toml(tmp_path):
 def test_config_values_of_the_wrong_type_or_range_are_named(tmp_path):
     """Not a TypeError of the check itself, a bare path error later, or numpy's unnamed seed limit."""
     path = tmp_path / "cfg.toml"
-    for bad, why in (("width = [1]", r"TrainConfig.width = \[1\]: must be one of"),
-                     ("seed = 4294967296", r"TrainConfig.seed = 4294967296: must be an integer in \[0, 2\*\*32\)"),
-                     ("val_data = 5\nval_gt = 6", "TrainConfig.val_data = 5: must be a path"),
-                     ('val_data = "d.hdf5"\nval_gt = 6', "TrainConfig.val_gt = 6: must be a path")):
-        path.write_text(bad + "\n")
-        with pytest.raises(ValueError, match=why):
-            TrainConfig.from_toml(path)
+    _assert_refused(path, [
+        ("width = [1]", r"TrainConfig.width = \[1\]: must be one of"),
+        ("seed = 4294967296", r"TrainConfig.seed = 4294967296: must be an integer in \[0, 2\*\*32\)"),
+        ("val_data = 5\nval_gt = 6", "TrainConfig.val_data = 5: must be a path"),
+        ('val_data = "d.hdf5"\nval_gt = 6', "TrainConfig.val_gt = 6: must be a path"),
+    ])
     assert TrainConfig(seed=2 ** 32 - 1).seed == 2 ** 32 - 1
     # a path object is kept as text, as config.json and the checkpoint store it
     c = TrainConfig(val_data=tmp_path / "d.hdf5", val_gt=tmp_path / "g.hdf5")
@@ -386,15 +392,14 @@ def test_config_values_that_would_be_misread_are_refused(tmp_path):
     """A fractional or textual crop was truncated / converted, the text "no" for a switch counted as true, and
     an infinite flow bound passed the check to give a NaN loss at step 1."""
     path = tmp_path / "cfg.toml"
-    for bad, why in (("crop = [32.5, 64]", r"TrainConfig.crop = \[32.5, 64\]: must be \(H, W\), two integers"),
-                     ('crop = ["32", "64"]', r"TrainConfig.crop = \['32', '64'\]: must be \(H, W\), two integers"),
-                     ('random_crop = "no"', "TrainConfig.random_crop = 'no': must be true or false"),
-                     ("random_start = 0", "TrainConfig.random_start = 0: must be true or false"),
-                     ('random_flip = "false"', "TrainConfig.random_flip = 'false': must be true or false"),
-                     ("max_flow_px_per_bin = inf", "TrainConfig.max_flow_px_per_bin = inf: must be a finite number")):
-        path.write_text(bad + "\n")
-        with pytest.raises(ValueError, match=why):
-            TrainConfig.from_toml(path)
+    _assert_refused(path, [
+        ("crop = [32.5, 64]", r"TrainConfig.crop = \[32.5, 64\]: must be \(H, W\), two integers"),
+        ('crop = ["32", "64"]', r"TrainConfig.crop = \['32', '64'\]: must be \(H, W\), two integers"),
+        ('random_crop = "no"', "TrainConfig.random_crop = 'no': must be true or false"),
+        ("random_start = 0", "TrainConfig.random_start = 0: must be true or false"),
+        ('random_flip = "false"', "TrainConfig.random_flip = 'false': must be true or false"),
+        ("max_flow_px_per_bin = inf", "TrainConfig.max_flow_px_per_bin = inf: must be a finite number"),
+    ])
     path.write_text("crop = [32, 64]\nrandom_crop = false\nmax_flow_px_per_bin = 2.5\n")
     c = TrainConfig.from_toml(path)
     assert (c.crop, c.random_crop, c.max_flow_px_per_bin) == ((32, 64), False, 2.5)
