@@ -285,9 +285,9 @@ class MvsecData:
         self.open()
         return self._num_events
 
-    def has(self, name: str) -> bool:
-        """Whether ``davis/<camera>/<name>`` exists."""
-        return isinstance(self.open()._file.get(_group_key(self.camera, name)), h5py.Dataset)
+    def has(self, name: str, camera: str | None = None) -> bool:
+        """Whether ``davis/<camera>/<name>`` exists (``camera``: another camera of the file; default this one)."""
+        return isinstance(self.open()._file.get(_group_key(camera or self.camera, name)), h5py.Dataset)
 
     @property
     def image_ts(self) -> np.ndarray:

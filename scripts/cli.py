@@ -191,6 +191,10 @@ def _add_solve(p: argparse.ArgumentParser) -> None:
                         "by the calibration's T_cam_imu and, with --rectify, its rectification), held fixed: "
                         "only the linear velocity and the depth are solved (cmax.gyro); windows the IMU "
                         "does not cover are flagged no_gyro")
+    p.add_argument("--gyro-imu", choices=("left", "right"), default=None,
+                   help="with --gyro: the DAVIS whose IMU is read (davis/<gyro-imu>/imu; default the solved "
+                        "camera's). Kalibr's camchain-imucam gives every camera's T_cam_imu relative to the one "
+                        "IMU it was calibrated with: for --camera right on such a calibration, name that IMU")
     p.add_argument("--gyro-bias", nargs="+", default=None, metavar="WX WY WZ | auto | still T0 T1",
                    help="with --gyro: the gyroscope's bias in rad/s (IMU frame), subtracted (default 0); auto: "
                         f"estimated first, as the median difference between the gyro and the method's own "
@@ -309,7 +313,7 @@ def _egomotion_solver(args, source):
         attrs = {"solver": config.to_attrs(), "calibration_file": str(path.resolve())}
         gyro, estimate = _gyro_rotation(args, source, calib, camera_name) if args.gyro else (None, {})
         if gyro is not None:
-            attrs["rotation_source"] = {**gyro.settings(), "imu_camera": camera_name, **estimate}
+            attrs["rotation_source"] = {**gyro.settings(), "imu_camera": args.gyro_imu or camera_name, **estimate}
         if args.method == "rotation":
             solver = RotationSolver(cam, config)
         elif args.method == "egomotion":
@@ -368,12 +372,23 @@ def _gyro_rotation(args, source, calib, camera_name: str):
     estimated here)."""
     from cmax.gyro import GyroError, GyroRotation
 
+    imu_name = args.gyro_imu or camera_name
     if not isinstance(source, MvsecData):
-        raise CliError(f"--gyro needs an MVSEC file with the camera's IMU (davis/{camera_name}/imu, imu_ts); "
+        raise CliError(f"--gyro needs an MVSEC file with the camera's IMU (davis/{imu_name}/imu, imu_ts); "
                        f"{args.events} is not one")
-    imu = source.imu()
+    if imu_name == camera_name:
+        imu = source.imu()
+    else:  # another DAVIS's IMU, on the same clock (MVSEC's cameras are hardware-synchronised)
+        try:
+            with MvsecData(source.path, camera=imu_name) as other:
+                imu = other.imu()
+        except MvsecFormatError as exc:
+            raise CliError(f"--gyro-imu {imu_name}: {exc}") from exc
     if imu is None:
-        raise CliError(f"--gyro: {source.path} has no davis/{camera_name}/imu and imu_ts")
+        other = "right" if imu_name == "left" else "left"
+        hint = (f" (davis/{other}/imu is there: --gyro-imu {other} reads it, for a calibration whose T_cam_imu is "
+                f"relative to that IMU)" if source.has("imu", other) else "")
+        raise CliError(f"--gyro: {source.path} has no davis/{imu_name}/imu and imu_ts{hint}")
     key = "cam1" if camera_name == "right" else "cam0"
     T = calib.extras.get("T_cam_imu")
     if T is None:
@@ -414,7 +429,7 @@ def _gyro_rotation(args, source, calib, camera_name: str):
             bias, spread, n = gyro.still_bias(t0, t1)
             gyro = gyro.with_bias(bias)
     except (GyroError, TypeError, ValueError) as exc:
-        raise CliError(f"--gyro: {source.path}: davis/{camera_name}/imu, imu_ts: {exc}") from exc
+        raise CliError(f"--gyro: {source.path}: davis/{imu_name}/imu, imu_ts: {exc}") from exc
     if still:
         print(f"cmax: note: --gyro-bias still: {np.array2string(bias, precision=5)} rad/s (IMU frame), the mean of "
               f"{n} gyro samples over {t0:g}-{t1:g} s (their spread {spread:.4f} rad/s: a camera that moved there "
@@ -571,6 +586,8 @@ def _check_solve_args(args) -> None:
     if args.gyro and args.method not in ("egomotion", "stereo-egomotion"):
         raise CliError("--gyro applies to --method egomotion|stereo-egomotion (the rotation solve would only "
                        "return the gyroscope's rate)")
+    if args.gyro_imu is not None and not args.gyro:
+        raise CliError("--gyro-imu needs --gyro")
     if args.gyro_bias is not None:
         if not args.gyro:
             raise CliError("--gyro-bias needs --gyro")

@@ -579,7 +579,7 @@ def _calibration(rig: StereoRig, lenses: dict | None = None):
         T_cam_imu = np.eye(4)
         T_cam_imu[:3, :3] = np.asarray(left.rectification_matrix, dtype=np.float64).T
         left = replace(left, extras={**left.extras, "T_cam_imu": T_cam_imu.tolist()})
-        return StereoCalibration(left, right)
+        return StereoCalibration(left, _with_imu_of(right, T_cam_imu))
     cam = rig.camera
     P_left = np.array([[cam.f, 0.0, cam.cx, 0.0], [0.0, cam.f, cam.cy, 0.0], [0.0, 0.0, 1.0, 0.0]])
     P_right = P_left.copy()
@@ -592,7 +592,15 @@ def _calibration(rig: StereoRig, lenses: dict | None = None):
     # cmax solve --gyro to assume it, with a note)
     left = CameraCalibration(projection_matrix=P_left, extras={"T_cam_imu": np.eye(4).tolist()}, **common)
     right = CameraCalibration(projection_matrix=P_right, T_cn_cnm1=T_rl, **common)
-    return StereoCalibration(left, right)
+    return StereoCalibration(left, _with_imu_of(right, np.eye(4)))
+
+
+def _with_imu_of(right, T_left_imu: np.ndarray):
+    """``right`` with the T_cam_imu Kalibr's camchain-imucam gives every camera relative to its one IMU (here
+    the left camera's): ``T_cn_cnm1 @ T_cam0_imu``. ``cmax solve --camera right --gyro --gyro-imu left`` reads
+    the left IMU through it."""
+    T = np.asarray(right.T_cn_cnm1, dtype=np.float64) @ np.asarray(T_left_imu, dtype=np.float64)
+    return replace(right, extras={**right.extras, "T_cam_imu": T.tolist()})
 
 
 def write_result(result: SimResult, out_dir, name: str) -> dict:

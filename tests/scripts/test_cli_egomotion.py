@@ -617,6 +617,48 @@ def test_gyro_holds_the_imus_rotation(sim, tmp_path, capsys):
     assert not out.exists()
 
 
+def test_gyro_imu_reads_another_cameras_imu(sim, tmp_path, capsys):
+    """``--gyro-imu left`` with ``--camera right``: the left DAVIS's gyro (the simulator writes only that one),
+    turned by the right camera's T_cam_imu (Kalibr's, relative to the one IMU it was calibrated with); without
+    it the missing right IMU is named, with the hint."""
+    import dataclasses
+
+    from scipy.spatial.transform import Rotation
+
+    from cmax.gyro import GyroRotation
+    from cmax.mvsec import MvsecData
+    from eval.calibration import find_camchain, read_camchain
+
+    with MvsecData(sim["data"]) as d:
+        imu, ts = d.imu()
+    stereo = read_camchain(find_camchain(sim["calib_dir"]))
+    T = np.asarray(stereo.right.extras["T_cam_imu"], np.float64)  # the simulator's: T_cn_cnm1 @ cam0's
+    np.testing.assert_allclose(T, np.asarray(stereo.right.T_cn_cnm1) @ np.asarray(stereo.left.extras["T_cam_imu"]))
+    T[:3, :3] = Rotation.from_rotvec([0.0, 0.05, 0.02]).as_matrix()  # a turned IMU, so that R's use shows
+    calib = write_camchain(tmp_path / "calib" / "camchain-turned.yaml", dataclasses.replace(
+        stereo, right=dataclasses.replace(stereo.right, extras={**stereo.right.extras, "T_cam_imu": T.tolist()})))
+    gyro = GyroRotation(imu, ts, rotation=T[:3, :3])
+    pred = tmp_path / "right.h5"
+    base = ["solve", sim["data"], "--out", pred, "--method", "egomotion", "--calib", calib,
+            "--no-progress", "--frame-step", 6, "--camera", "right", "--gyro"]
+    rc, _, err = cli(capsys, *base)
+    assert rc == 2 and (f"--gyro: {sim['data']} has no davis/right/imu and imu_ts (davis/left/imu is there: "
+                        "--gyro-imu left reads it") in err, err
+    assert not pred.exists()
+    rc, _, err = cli(capsys, *base, "--gyro-imu", "left")
+    assert rc == 0, err
+    res = read_result(pred, load_flow=False)
+    ok = np.flatnonzero(np.array(res.status) == "ok")
+    assert ok.size >= len(res) - 1
+    for k in ok:
+        np.testing.assert_allclose(res.extras["angular_velocity_rad_per_s"][k], gyro(res.t0_s[k], res.t1_s[k]),
+                                   rtol=1e-9, atol=1e-12)
+    assert res.attrs["rotation_source"]["imu_camera"] == "left"
+    rc, _, err = cli(capsys, "solve", sim["data"], "--out", tmp_path / "x.h5", "--method", "egomotion", "--calib",
+                     sim["calib_dir"], "--no-progress", "--gyro-imu", "left")
+    assert rc == 2 and "--gyro-imu needs --gyro" in err, err
+
+
 def test_gyro_rotation_turns_the_imu_into_the_rectified_camera(sim):
     """``_gyro_rotation`` with a camchain's ``T_cam_imu`` (IMU -> raw camera) and ``--rectify``: ``R_rect
     T_cam_imu`` in that order (two rotations that do not commute, unlike the simulator's ``R_rect R_rect^T``),
@@ -641,7 +683,8 @@ def test_gyro_rotation_turns_the_imu_into_the_rectified_camera(sim):
                                 extras={**calib.extras, "T_cam_imu": T.tolist(), "timeshift_cam_imu": 0.004})
     with MvsecData(sim["data"]) as source:
         for rectify, expected in ((True, r_rect @ r_cam_imu), (False, r_cam_imu)):
-            args = argparse.Namespace(events=sim["data"], rectify=rectify, gyro_bias=[0.01, -0.02, 0.03])
+            args = argparse.Namespace(events=sim["data"], rectify=rectify, gyro_bias=[0.01, -0.02, 0.03],
+                                      gyro_imu=None)
             gyro, estimate = _gyro_rotation(args, source, calib, "left")
             assert estimate == {}  # a bias given, none estimated
             np.testing.assert_allclose(gyro.rotation, expected, atol=1e-12)
@@ -686,7 +729,7 @@ def test_gyro_errors_of_the_calibration_name_its_keys(sim):
     from scripts.cli import CliError, _gyro_rotation
 
     calib = read_camera(find_camchain(sim["calib_dir"]), "cam0")
-    args = argparse.Namespace(events=sim["data"], rectify=False, gyro_bias=None)
+    args = argparse.Namespace(events=sim["data"], rectify=False, gyro_bias=None, gyro_imu=None)
     cases = (({"T_cam_imu": (2 * np.eye(4)).tolist()},
               "--calib: cam0.T_cam_imu is no rotation: rotation: expected a (3, 3) rotation matrix"),
              ({"timeshift_cam_imu": "abc"}, "--calib: cam0.timeshift_cam_imu must be a finite number of seconds, "
