@@ -1607,18 +1607,19 @@ _INTERRUPTED = {
 
 
 
-def _disk_full_kept(args) -> str:
-    """What a command stopped by a full disk left and how to go on: as after an interrupt, but a training run
-    keeps its last periodic checkpoint (not one of the step under way)."""
+def _disk_full_kept(args, room: str = "once there is room") -> str:
+    """What a command stopped by a full disk (or, with ``room`` saying what to change, a lack of memory) left
+    and how to go on: as after an interrupt, but a training run keeps its last periodic checkpoint (not one of
+    the step under way)."""
     if args.command == "train":
         if not (Path(args.out) / "checkpoint.pt").is_file():
-            return "no checkpoint was written yet: run again without --resume once there is room"
-        return "the run's last checkpoint is kept, run again with --resume once there is room to continue from it"
+            return f"no checkpoint was written yet: run again without --resume {room}"
+        return f"the run's last checkpoint is kept, run again with --resume {room} to continue from it"
     if args.command in ("solve", "evaluate", "predict"):
-        return "finished windows are kept, run again with --resume once there is room to continue"
+        return f"finished windows are kept, run again with --resume {room} to continue"
     if args.command == "demo":
-        return "the simulated sequences finished so far are cached; rerun once there is room"
-    return "nothing was written; run again once there is room"
+        return f"the simulated sequences finished so far are cached; rerun {room}"
+    return f"nothing was written; run again {room}"
 
 
 def _interrupted(args) -> str:
@@ -1684,6 +1685,13 @@ def main(argv: list[str] | None = None, *, nested: bool = False) -> int:
         if isinstance(exc, OSError) and exc.errno in DISK_FULL and not nested:  # (a demo step: the demo's words)
             message += f" (not enough disk space); {_disk_full_kept(args)}"
         print(f"cmax: error: {message}", file=sys.stderr)
+        return 2
+    except MemoryError as exc:
+        if nested:
+            raise
+        what = " ".join(str(exc).split()) or "an allocation failed"
+        less = "with less to hold at once (a shorter sequence, fewer events per window, a smaller batch) or more memory"
+        print(f"cmax: error: out of memory ({what}); {_disk_full_kept(args, less)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         if nested:

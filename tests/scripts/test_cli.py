@@ -467,6 +467,43 @@ def test_a_full_disk_says_what_was_kept(tmp_path, capsys, monkeypatch):
     assert [p.name for p in (tmp_path / "r.h5.parts").glob("*.npz")] == ["0000000.npz"]
 
 
+def test_running_out_of_memory_says_what_was_kept(tmp_path, capsys, monkeypatch):
+    """A MemoryError (``cmax simulate --duration 1e9`` asked numpy for 1.46 TiB) is an error message saying
+    what was kept, not a traceback: finished windows of a solve, nothing of a simulation."""
+    import cmax.driver
+    import eval.simulator
+
+    with np.load(ROOT / "tests" / "data" / "davis346_sample.npz") as d:
+        sliced = {k: d[k][:3000] for k in "txyp"}
+    npz = tmp_path / "davis_slice.npz"
+    np.savez(npz, sensor_size=np.array([260, 346]), **sliced)
+    written = []
+
+    def write_part(parts, k, record, real=cmax.driver._write_part):
+        if written:
+            raise MemoryError("Unable to allocate 1.46 TiB for an array")
+        written.append(k)
+        real(parts, k, record)
+
+    monkeypatch.setattr(cmax.driver, "_write_part", write_part)
+    rc, _, err = _run(capsys, npz, "--out", tmp_path / "r.h5", "--window-ms", 30)
+    assert rc == 2 and "Traceback" not in err
+    assert err.strip() == ("cmax: error: out of memory (Unable to allocate 1.46 TiB for an array); finished windows "
+                           "are kept, run again with --resume with less to hold at once (a shorter sequence, fewer "
+                           "events per window, a smaller batch) or more memory to continue")
+
+    def simulate(*args, **kwargs):
+        raise MemoryError()
+
+    monkeypatch.setattr(eval.simulator, "simulate", simulate)
+    out = tmp_path / "sim"
+    rc = main(["simulate", "rotation", "--out", str(out), "--name", "x", "--duration", "1e9"])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.startswith("cmax: error: out of memory (an allocation failed); nothing was written; run "
+                                      "again with less to hold"), err
+    assert not out.exists() or not any(out.iterdir())
+
+
 def test_real_recording_every_window_with_min_window_events(tmp_path, capsys):
     """The bundled recording, every 30 ms window solved on the 2,000 events centred on it (the demo's
     settings): on each window's own events the flow lowers the loss and sharpens the image of warped
