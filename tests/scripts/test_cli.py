@@ -56,6 +56,15 @@ def _mvsec(tmp_path, frames: int = 5, name="seq_data.hdf5"):
     ), ts
 
 
+def _davis_slice(tmp_path, n: int = 3000):
+    """The first ``n`` events of the bundled DAVIS 346 recording (3000: about 90 ms) as an .npz input."""
+    with np.load(ROOT / "tests" / "data" / "davis346_sample.npz") as d:
+        sliced = {k: d[k][:n] for k in "txyp"}
+    npz = tmp_path / "davis_slice.npz"
+    np.savez(npz, sensor_size=np.array([260, 346]), **sliced)
+    return npz
+
+
 def _run(capsys, *argv):
     rc = main(["solve", *map(str, argv), "--no-progress"])
     captured = capsys.readouterr()
@@ -429,10 +438,7 @@ def test_output_that_is_a_folder_is_refused_before_anything_is_written(tmp_path,
 
 def test_smoke_real_davis346_sample(tmp_path, capsys):
     """Real DAVIS 346 events (first 3000, about 90 ms) through the whole command."""
-    with np.load(ROOT / "tests" / "data" / "davis346_sample.npz") as d:
-        sliced = {k: d[k][:3000] for k in "txyp"}
-    npz = tmp_path / "davis_slice.npz"
-    np.savez(npz, sensor_size=np.array([260, 346]), **sliced)
+    npz = _davis_slice(tmp_path)
     out = tmp_path / "r.h5"
     rc, stdout, err = _run(capsys, npz, "--out", out, "--window-ms", 30)
     assert rc == 0, err
@@ -447,10 +453,7 @@ def test_a_full_disk_says_what_was_kept(tmp_path, capsys, monkeypatch):
 
     import cmax.driver
 
-    with np.load(ROOT / "tests" / "data" / "davis346_sample.npz") as d:
-        sliced = {k: d[k][:3000] for k in "txyp"}
-    npz = tmp_path / "davis_slice.npz"
-    np.savez(npz, sensor_size=np.array([260, 346]), **sliced)
+    npz = _davis_slice(tmp_path)
     written = []
 
     def write_part(parts, k, record, real=cmax.driver._write_part):
@@ -473,10 +476,7 @@ def test_running_out_of_memory_says_what_was_kept(tmp_path, capsys, monkeypatch)
     import cmax.driver
     import eval.simulator
 
-    with np.load(ROOT / "tests" / "data" / "davis346_sample.npz") as d:
-        sliced = {k: d[k][:3000] for k in "txyp"}
-    npz = tmp_path / "davis_slice.npz"
-    np.savez(npz, sensor_size=np.array([260, 346]), **sliced)
+    npz = _davis_slice(tmp_path)
     written = []
 
     def write_part(parts, k, record, real=cmax.driver._write_part):
