@@ -127,8 +127,8 @@ class EgomotionConfig:
         :mod:`cmax.driver` as ``previous``), on the same depth levels as the cold start, and the lower of
         the two objectives wins (``warm_start_won`` says which). The windows are solved in chains of ``L``
         (``k // L``), the first of each cold only: a chain is one process's, so the answers do not depend
-        on ``--jobs`` or on where a run was resumed. It costs about twice the time. Measured in
-        ``benchmarks/README.md`` ("A warm start from the previous window").
+        on ``--jobs`` or on where a run was resumed. It costs 1.6-1.8 times the time (the second start skips
+        the patch-flow fit). Measured in ``benchmarks/README.md`` ("A warm start from the previous window").
     rigid_starts: the best sweep candidates each solved on the first depth level; the lowest objective
         goes on to the finer levels. The sweep tries each direction with the rotation solve's ``w`` and
         with ``w - rho (-d_y, d_x, 0)`` (the rotation that the translation ``d`` at inverse depth ``rho``

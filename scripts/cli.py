@@ -159,7 +159,7 @@ def _add_solve(p: argparse.ArgumentParser) -> None:
                         "window's patch flow) or sweep (the rotation solve, then a plane sweep)")
     p.add_argument("--warm-start", type=int, nargs="?", const=16, default=None, metavar="L",
                    help="egomotion / stereo-egomotion: also solve each window from the previous window's answer "
-                        "and keep the lower objective (about twice the time); windows in chains of L (default "
+                        "and keep the lower objective (1.6-1.8 times the time); windows in chains of L (default "
                         "16), the first of each cold, so --jobs and --resume give the same answers "
                         "(EgomotionConfig.warm_chain); default off")
     p.add_argument("--stereo-depth", choices=DEPTH_METHODS, default="matching",
