@@ -30,6 +30,8 @@ import numpy as np
 from cmax.atomic import atomic_path
 from cmax.mvsec import kind_hint
 
+from .metrics import MetricsError, _check_rotations
+
 __all__ = [
     "GT_PREFIX",
     "FlowDistSequence",
@@ -59,6 +61,22 @@ def _as_ts(name: str, ts, n: int) -> np.ndarray:
     return ts
 
 
+def _rotation_problem(name: str, pose: np.ndarray) -> str | None:
+    """Why the rotation parts of the finite poses of ``pose`` (P, 4, 4) are not all rotations (orthonormal with
+    det +1, within :func:`eval.metrics.arre_rad`'s tolerance), or None. A pose holding NaN/inf is left to the
+    caller (the readers' "no GT pose there"). A scaled or reflected matrix is no rotation: scipy's slerp
+    projected a scaled one onto a rotation without a word, and raised a bare ValueError naming no file for a
+    reflected one."""
+    if pose.shape[0] == 0:
+        return None
+    finite = np.all(np.isfinite(pose), axis=(1, 2))
+    try:
+        _check_rotations(name, np.where(finite[:, None, None], pose[:, :3, :3], np.eye(3)))
+    except MetricsError as exc:
+        return f"{exc} (the poses' rotation parts)"
+    return None
+
+
 def _check_poses(name: str, pose) -> np.ndarray:
     pose = np.asarray(pose, dtype=np.float64)
     if pose.ndim != 3 or pose.shape[1:] != (4, 4):
@@ -67,6 +85,9 @@ def _check_poses(name: str, pose) -> np.ndarray:
         raise MvsecGTError(f"{name}: poses hold NaN/inf")
     if pose.shape[0] and not np.allclose(pose[:, 3, :], [0.0, 0.0, 0.0, 1.0]):
         raise MvsecGTError(f"{name}: the last row of every pose must be [0, 0, 0, 1]")
+    problem = _rotation_problem(name, pose)
+    if problem:
+        raise MvsecGTError(problem)
     return pose
 
 
@@ -243,7 +264,8 @@ class MvsecGT:
         return self._ts("pose_ts", "pose")
 
     def poses(self) -> np.ndarray:
-        """(P, 4, 4) float64 ``T_world_cam`` (loop-closed ``pose``)."""
+        """(P, 4, 4) float64 ``T_world_cam`` (loop-closed ``pose``); MvsecGTError naming the file and key where the
+        rotation part of a pose without NaN/inf is not a rotation (orthonormal with det +1, within 1e-4)."""
         return self._read_poses("pose")
 
     @property
@@ -255,9 +277,14 @@ class MvsecGT:
         return self._read_poses("odometry")
 
     def _read_poses(self, key: str) -> np.ndarray:
+        """The poses of ``key``; an MvsecGTError naming the file and key where a finite pose's rotation part is
+        not a rotation (a pose holding NaN/inf is kept: no GT pose there, which the evaluation skips)."""
         arr = np.asarray(self._dataset(key)[...], dtype=np.float64)
         if arr.ndim != 3 or arr.shape[1:] != (4, 4):
             raise MvsecGTError(f"{self.path}: {GT_PREFIX}/{key} has shape {arr.shape}, expected (P, 4, 4)")
+        problem = _rotation_problem(f"{GT_PREFIX}/{key}", arr)
+        if problem:
+            raise MvsecGTError(f"{self.path}: {problem}")
         return arr
 
     @property

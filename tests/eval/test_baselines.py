@@ -82,6 +82,17 @@ def test_a_nan_gt_pose_is_skipped_and_unsorted_pose_times_are_named(tmp_path):
     with pytest.raises(MvsecGTError, match=r"a_gt\.hdf5: davis/left/pose_ts is not strictly increasing"):
         training_statistics([a])
 
+def test_a_gt_pose_whose_rotation_is_no_rotation_is_named(tmp_path):
+    """A scaled GT rotation made every velocity of its pairs wrong, silently: an error naming the file and pose."""
+    import h5py
+
+    a = _gt(tmp_path / "a_gt.hdf5", 2.0, 4.0, np.random.default_rng(0))
+    with h5py.File(a, "r+") as f:
+        f["davis/left/pose"][4, :3, :3] *= 2.0
+    with pytest.raises(MvsecGTError, match=r"a_gt\.hdf5: davis/left/pose: .*davis/left/pose\[4\]"):
+        training_statistics([a])
+
+
 def test_missing_gt_is_an_error(tmp_path):
     with pytest.raises(MvsecGTError, match="at least one"):
         training_statistics([])

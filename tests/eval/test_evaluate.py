@@ -652,6 +652,26 @@ def test_a_gt_pose_that_is_nan_leaves_out_its_windows_and_unsorted_pose_times_ar
     with pytest.raises(EvaluationError, match=r"seq_gt\.hdf5: davis/left/pose_ts is not strictly increasing"):
         run(seq, pred, tmp_path / "out2")
 
+def test_a_gt_pose_whose_rotation_is_no_rotation_is_refused(seq, tmp_path):
+    """A GT pose whose rotation part is scaled (slerp projected it onto a rotation: scored without a word) or
+    reflected (scipy's bare ValueError, a traceback): an EvaluationError naming the GT file, the key and the pose,
+    and no metrics.json. (Refused, not skipped as a NaN pose is: NaN marks no GT there, a non-rotation a broken
+    file.)"""
+    import h5py
+
+    with MvsecData(seq["data"]) as d:
+        w, v = body_velocities(d.frame_windows(1))
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V,
+                     extras={"angular_velocity_rad_per_s": w, "linear_velocity": v})
+    for i, scale in enumerate((np.array([1.0, 1.0, 1.5]), np.array([-1.0, 1.0, 1.0]))):
+        with h5py.File(seq["gt"], "r+") as f:
+            f["davis/left/pose"][3, :3, :3] = gt_pose(seq["gt_ts"][3])[:3, :3] * scale
+        with pytest.raises(EvaluationError, match=r"seq_gt\.hdf5: davis/left/pose: 1 of \d+ matrices are not "
+                                                  r"rotations .*davis/left/pose\[3\]"):
+            run(seq, pred, tmp_path / f"out{i}")
+        assert not (tmp_path / f"out{i}" / "metrics.json").exists()
+
+
 def test_a_gt_depth_or_pose_key_of_another_length_is_an_evaluation_error(seq, tmp_path):
     """The GT file's depth and poses are read after the flow: a bad one is an EvaluationError naming the file
     and key (it was a bare MvsecGTError, which the command line printed as a traceback)."""

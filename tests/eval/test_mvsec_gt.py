@@ -113,6 +113,7 @@ def test_reader_flags_mismatched_resolution_and_ts_length(tmp_path):
     (dict(flow_dist_ts=np.arange(4.0)), "flow_dist_ts: expected shape"),
     (dict(flow_dist_ts=np.array([0.0, 1.0, 1.0, 2.0, 3.0])), "strictly increasing"),
     (dict(pose=np.zeros((4, 4, 4))), "last row"),
+    (dict(pose=np.tile(np.diag([1.0, 1.0, 1.5, 1.0]), (4, 1, 1))), r"pose\[0\] has max \|R\^T R - I\| = 1\.25"),
     (dict(pose_ts=np.array([0.0, 2.0, 1.0, 3.0])), "not sorted"),
     (dict(depth_image_rect=np.zeros((3, H))), r"\(D, H, W\)"),
     (dict(depth_image_rect_ts=np.array([0.0, np.nan, 1.0])), "NaN"),
@@ -126,6 +127,28 @@ def test_writer_rejects_bad_input_and_writes_nothing(tmp_path, change, message):
     with pytest.raises(MvsecGTError, match=message):
         write_mvsec_gt(tmp_path / "bad_gt.hdf5", **d)
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("rotation, measures", [(np.diag([1.0, 1.0, 1.5]), "= 1.25, det = 1.5"),
+                                                (np.diag([-1.0, 1.0, 1.0]), "= 0, det = -1")])
+def test_reader_refuses_a_pose_whose_rotation_is_none(tmp_path, rotation, measures):
+    """A finite GT pose whose rotation part is scaled or reflected: an error naming the file, the key and the pose
+    (the evaluation's slerp projected a scaled one onto a rotation without a word; a reflected one raised scipy's
+    bare ValueError); a NaN pose is kept (no GT pose there), as the evaluation expects."""
+    d = sample(np.random.default_rng(5))
+    path = write_mvsec_gt(tmp_path / "r_gt.hdf5", **d, odometry=d["pose"], odometry_ts=d["pose_ts"])
+    with h5py.File(path, "r+") as f:
+        f["davis/left/pose"][0] = np.nan
+        f["davis/left/odometry"][1, :3, :3] = rotation
+    with MvsecGT(path) as gt:
+        assert np.all(np.isnan(gt.poses()[0])) and np.all(np.isfinite(gt.poses()[1:]))
+        with pytest.raises(MvsecGTError, match=rf"r_gt\.hdf5: davis/left/odometry: 1 of 4 matrices are not rotations "
+                                               rf".*davis/left/odometry\[1\] has max \|R\^T R - I\| {measures}"):
+            gt.odometry()
+    with h5py.File(path, "r+") as f:
+        f["davis/left/pose"][2, :3, :3] = rotation
+    with MvsecGT(path) as gt, pytest.raises(MvsecGTError, match=r"r_gt\.hdf5: davis/left/pose: .*/pose\[2\]"):
+        gt.poses()
 
 
 def test_writer_rejects_nan_flow(tmp_path):

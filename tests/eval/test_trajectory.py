@@ -201,3 +201,25 @@ def test_a_gt_without_two_poses_is_named(tmp_path):
             f[f"davis/left/{key}"] = empty
     with pytest.raises(ValueError, match=r"seq_gt\.hdf5: davis/left/pose holds 0 poses"):
         trajectory_from_result(pred, small["gt"])
+
+
+def test_a_gt_pose_whose_rotation_is_no_rotation_is_named(tmp_path, capsys):
+    """A scaled GT rotation (slerp projected it, silently) is an error naming the GT file, key and pose, in Python
+    and as `cmax trajectory`'s one-line error."""
+    import h5py
+
+    from scripts.cli import main
+    from tests.eval.test_evaluate import body_velocities, make_pred, make_sequence
+
+    small = make_sequence(tmp_path)
+    with MvsecData(small["data"]) as d:
+        w, v = body_velocities(d.frame_windows(1))
+    pred = make_pred(tmp_path / "p.h5", small["data"], 1, lambda k, t0, t1: np.zeros(2),
+                     extras={"angular_velocity_rad_per_s": w, "linear_velocity": v})
+    with h5py.File(small["gt"], "r+") as f:
+        f["davis/left/pose"][5, :3, :3] *= 1.01
+    with pytest.raises(ValueError, match=r"seq_gt\.hdf5: davis/left/pose: .* davis/left/pose\[5\] has max"):
+        trajectory_from_result(pred, small["gt"])
+    out = tmp_path / "t.png"
+    assert main(["trajectory", "--gt", str(small["gt"]), "--pred", str(pred), "--out", str(out)]) == 2
+    assert "davis/left/pose[5]" in capsys.readouterr().err and not out.exists()
