@@ -32,8 +32,8 @@ problem: missing files or keys, data / GT / prediction of different resolution, 
 ``depth_m`` / ``inverse_depth`` / velocities of another per-window shape than (H, W) / (3,), data and GT of
 different sequences (non-overlapping times, or different names in ``X_data.hdf5`` / ``Y_gt.hdf5`` /
 the prediction's ``source_file``), prediction windows that are not the data's frame windows for the
-requested ``dt`` (the message names the offending window and the dt it does span), or one frame window given
-twice.
+requested ``dt`` (the message names the offending window and the dt it does span), one frame window given
+twice, or GT flow (or depth) times that are not finite and strictly increasing.
 
 Output, in ``out_dir`` (written atomically; nothing half-written):
 
@@ -382,6 +382,10 @@ class _Inputs:
         if self.gt_ts.size < 2:
             raise EvaluationError(f"{self.gt_path}: needs at least two GT flow timestamps, "
                                   f"has {self.gt_ts.size}")
+        # (repeated or decreasing times made every window outside_gt, a NaN one scored windows near it wrongly:
+        # both without a word on the file)
+        _check_gt_times(self.gt_path, "timestamps" if self.gt_path.suffix.lower() == ".npz" else
+                       "davis/left/flow_dist_ts", self.gt_ts)
         if self.gt_ts[-1] < self.first_event_t or self.gt_ts[0] > self.last_event_t:
             raise EvaluationError(
                 f"GT flow times [{self.gt_ts[0]!r}, {self.gt_ts[-1]!r}] s ({self.gt_path}) do not overlap "
@@ -659,6 +663,18 @@ def _depth_frame(inp: _Inputs, k: int, key: str, dts: np.ndarray, half: float, r
     return pred, gt, mask
 
 
+def _check_gt_times(gt_path, key: str, ts: np.ndarray) -> None:
+    """An :class:`EvaluationError` naming ``gt_path`` and ``key`` unless the GT times ``ts`` are finite and strictly
+    increasing (the GT depth's and the GT flow's: a NaN or repeated time cannot be matched or interpolated)."""
+    steps = np.flatnonzero(np.diff(ts) <= 0)
+    if np.all(np.isfinite(ts)) and not steps.size:
+        return
+    first = (f"; {key}[{int(steps[0])}] = {float(ts[steps[0]])!r}, {key}[{int(steps[0]) + 1}] = "
+             f"{float(ts[steps[0] + 1])!r}" if steps.size else "")
+    raise EvaluationError(f"{gt_path}: {key} must be finite and strictly increasing ({int(np.sum(~np.isfinite(ts)))} "
+                          f"not finite, {steps.size} steps not increasing{first})")
+
+
 def _depth_times(inp: _Inputs):
     """(GT depth timestamps, half their median spacing, whether they are ``depth_image_raw``'s), or None
     without GT depth. The raw grid's GT is preferred: the predictions and the event mask are indexed by
@@ -675,11 +691,7 @@ def _depth_times(inp: _Inputs):
     if dts.size == 0:
         return None
     # (a NaN time was every window's nearest frame, and decreasing times matched none: both silently)
-    if not np.all(np.isfinite(dts)) or np.any(np.diff(dts) <= 0):
-        key = "depth_image_raw_ts" if raw else "depth_image_rect_ts"
-        raise EvaluationError(f"{inp.gt_path}: davis/left/{key} must be finite and strictly increasing "
-                              f"({int(np.sum(~np.isfinite(dts)))} not finite, {int(np.sum(np.diff(dts) <= 0))} "
-                              "steps not increasing)")
+    _check_gt_times(inp.gt_path, f"davis/left/{'depth_image_raw_ts' if raw else 'depth_image_rect_ts'}", dts)
     # one depth frame has no spacing of its own: the GT flow's (MVSEC's depth and flow share their times), where it
     # matched every window however far from it
     return dts, 0.5 * float(np.median(np.diff(dts if dts.size > 1 else inp.gt_ts))), raw

@@ -727,6 +727,33 @@ def test_gt_depth_times_that_cannot_be_matched_are_refused_and_one_frame_is_matc
     m = run(seq, pred, tmp_path / "near")
     assert m["depth"]["10"] == pytest.approx(0.5) and m["depth_details"]["per_threshold"]["10"]["n_frames"] == 1
 
+def test_gt_flow_times_that_repeat_or_hold_a_nan_are_refused(seq, tmp_path):
+    """GT flow times that repeat (every window was outside_gt: "no window could be scored", the file unnamed) or
+    hold a NaN (the windows near it were scored against the wrong GT flow, silently) are an EvaluationError naming
+    the file and the key, by the GT depth times' check; and so for the timestamps of EV-FlowNet's npz."""
+    import h5py
+
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V)
+    ts = seq["gt_ts"]
+    repeated, nan = ts.copy(), ts.copy()
+    repeated[5] = repeated[4]
+    nan[5] = np.nan
+    for i, (bad, why) in enumerate(((repeated, r"0 not finite, 1 steps not increasing; davis/left/flow_dist_ts\[4\] "
+                                                r"= .*, davis/left/flow_dist_ts\[5\] = "),
+                                    (nan, "1 not finite, 0 steps not increasing"))):
+        with h5py.File(seq["gt"], "r+") as f:
+            f["davis/left/flow_dist_ts"][...] = bad
+        with pytest.raises(EvaluationError, match=r"seq_gt\.hdf5: davis/left/flow_dist_ts must be finite and "
+                                                  rf"strictly increasing \({why}"):
+            run(seq, pred, tmp_path / f"out{i}")
+        assert not (tmp_path / f"out{i}").exists()
+    npz = tmp_path / "seq_gt_flow_dist.npz"
+    flow = np.full((ts.size, H, W), 1.0)
+    np.savez(npz, timestamps=nan, x_flow_dist=flow, y_flow_dist=flow)
+    with pytest.raises(EvaluationError, match=r"seq_gt_flow_dist\.npz: timestamps must be finite and strictly"):
+        evaluate_flow(seq["data"], npz, pred, 1, out_dir=tmp_path / "out_npz", progress=False)
+
+
 def test_a_depth_or_motion_that_cannot_be_scored_is_said(seq, tmp_path):
     """A result's depth or velocities that the GT has nothing to score against (or a linear velocity without the
     angular one) get a warning and a note in metrics.json: they were left out without a word."""
