@@ -25,6 +25,10 @@ Attributes: ``format = "cmax-result"``, ``format_version``, ``attrs_json`` (ever
 solver settings, source file, windowing options, as JSON, read back exactly) and the same settings
 flattened into plain attributes (``solver.patch_size`` ...) for tools such as ``h5dump``.
 
+Every reader refuses a file whose ``format_version`` is newer than :data:`FORMAT_VERSION` (a later cmax's
+layout, which this one would misread) or is not a positive integer; a file without the attribute (written by
+hand or by another tool) is read as this version, its keys and shapes checked one by one as always.
+
 Files are written to a temporary file in the target folder and moved into place (``os.replace``), so
 a reader never sees a half-written result; :class:`ResultWriter` writes window by window, so a result
 larger than memory can be assembled.
@@ -43,7 +47,7 @@ import h5py
 import numpy as np
 
 from .atomic import DISK_FULL, commit_temp, discard_temp, make_temp, require_free, sweep_once
-from .mvsec import kind_hint
+from .mvsec import hdf5_kind, kind_hint
 
 __all__ = [
     "FORMAT_NAME",
@@ -339,13 +343,45 @@ def write_result(path: str | os.PathLike, result: SolveResult) -> Path:
     return Path(path)
 
 
+def _version_problem(path: Path, f: h5py.File) -> str | None:
+    """Why this cmax cannot read the result file ``f`` by its ``format_version`` attribute, or None (module
+    docstring; a file of another kind is left to the missing keys' message, which says what it is)."""
+    if "format_version" not in f.attrs or hdf5_kind(f) not in (None, "cmax:" + FORMAT_NAME):
+        return None
+    value = f.attrs["format_version"]
+    if isinstance(value, np.ndarray) and value.shape in ((), (1,)):
+        value = value.reshape(()).item()
+    elif isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and value.is_integer():
+        value = int(value)
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        return (f"{path}: attribute format_version is {value!r}, not a format version (a positive integer; this cmax "
+                f"reads format_version {FORMAT_VERSION})")
+    if value > FORMAT_VERSION:
+        return (f"{path}: format_version {value}: the file was written by a newer cmax, and this cmax reads "
+                f"format_version {FORMAT_VERSION} (at most); read it with the cmax that wrote it, or a later one")
+    return None
+
+
 def _open(path: Path) -> h5py.File:
+    """``path`` open for reading; ResultFileError naming it where it is missing, not HDF5, or of a
+    ``format_version`` this cmax cannot read (:func:`_version_problem`)."""
     if not path.exists():
         raise ResultFileError(f"{path}: no such file")
     try:
-        return h5py.File(path, "r")
+        f = h5py.File(path, "r")
     except OSError as exc:
         raise ResultFileError(f"{path}: cannot open as HDF5 (not HDF5, or truncated): {exc}") from exc
+    try:
+        problem = _version_problem(path, f)
+    except BaseException:
+        f.close()
+        raise
+    if problem:
+        f.close()
+        raise ResultFileError(problem)
+    return f
 
 
 def read_result(path: str | os.PathLike, load_flow: bool = True, extras=None) -> SolveResult:
@@ -357,8 +393,9 @@ def read_result(path: str | os.PathLike, load_flow: bool = True, extras=None) ->
         extras: names of the extra arrays to read (those the file has); default None: all of them.
 
     Raises:
-        ResultFileError: not a readable HDF5 file, a missing key, or arrays whose first dimension is not
-            the same K (the message names the file and the key).
+        ResultFileError: not a readable HDF5 file, a ``format_version`` newer than :data:`FORMAT_VERSION` (or
+            not a version), a missing key, or arrays whose first dimension is not the same K (the message names
+            the file and the key).
     """
     path = Path(path)
     f = _open(path)

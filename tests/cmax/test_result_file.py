@@ -18,6 +18,7 @@ from cmax.result_file import (
     read_window_array,
     read_window_flow,
     summarize,
+    update_result,
     write_result,
 )
 
@@ -282,6 +283,39 @@ def test_damaged_columns_and_settings_are_named(tmp_path, edit, message):
     with pytest.raises(ResultFileError) as info:
         read_result(path)
     assert str(info.value).startswith(f"{path}: {message}"), info.value
+
+
+def test_a_newer_or_unknown_format_version_is_refused_and_a_missing_one_read(tmp_path):
+    """A result of a newer format_version (a later cmax's layout) was read without a word: every reader refuses it,
+    naming the file, its version and the version this cmax reads, and update_result leaves it as it was; a version
+    that is no positive integer is refused alike; a file without the attribute (written by hand) is read."""
+    from cmax.result_file import FORMAT_VERSION
+
+    path = write_result(tmp_path / "r.h5", _result())
+    with h5py.File(path, "a") as f:
+        f.attrs["format_version"] = FORMAT_VERSION + 1
+    before = path.read_bytes()
+    newer = (rf"r\.h5: format_version {FORMAT_VERSION + 1}: the file was written by a newer cmax, and this cmax "
+             rf"reads format_version {FORMAT_VERSION} \(at most\)")
+    for read in (read_result, lambda p: read_result(p, load_flow=False), lambda p: read_window_flow(p, 0),
+                 lambda p: read_window_array(p, "angular_velocity_rad_per_s", 0),
+                 lambda p: update_result(p, attrs={"note": "x"})):
+        with pytest.raises(ResultFileError, match=newer):
+            read(path)
+    assert path.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["r.h5"]
+    for bad in (0, -1, 1.5, "1", np.array([1, 2])):
+        with h5py.File(path, "a") as f:
+            f.attrs["format_version"] = bad
+        with pytest.raises(ResultFileError, match=r"r\.h5: attribute format_version is .*, not a format version "
+                                                  rf"\(a positive integer; this cmax reads format_version "
+                                                  rf"{FORMAT_VERSION}\)"):
+            read_result(path)
+    with h5py.File(path, "a") as f:
+        f.attrs["format_version"] = np.int32(FORMAT_VERSION)
+    _assert_same(read_result(path), _result())
+    with h5py.File(path, "a") as f:
+        del f.attrs["format_version"]
+    _assert_same(read_result(path), _result())
 
 
 def test_truncated_and_missing_files(tmp_path):
