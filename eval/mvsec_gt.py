@@ -61,15 +61,21 @@ def _as_ts(name: str, ts, n: int) -> np.ndarray:
     return ts
 
 
-def _rotation_problem(name: str, pose: np.ndarray) -> str | None:
-    """Why the rotation parts of the finite poses of ``pose`` (P, 4, 4) are not all rotations (orthonormal with
-    det +1, within :func:`eval.metrics.arre_rad`'s tolerance), or None. A pose holding NaN/inf is left to the
-    caller (the readers' "no GT pose there"). A scaled or reflected matrix is no rotation: scipy's slerp
-    projected a scaled one onto a rotation without a word, and raised a bare ValueError naming no file for a
-    reflected one."""
+def _rigid_problem(name: str, pose: np.ndarray) -> str | None:
+    """Why the finite poses of ``pose`` (P, 4, 4) are not all rigid transforms, or None: a last row other than
+    [0, 0, 0, 1], or a rotation part that is not a rotation (orthonormal with det +1, within
+    :func:`eval.metrics.arre_rad`'s tolerance). A pose holding NaN/inf is left to the caller (the readers' "no GT
+    pose there"). A scaled or reflected matrix is no rotation: scipy's slerp projected a scaled one onto a
+    rotation without a word, and raised a bare ValueError naming no file for a reflected one; another last row
+    was a bare MetricsError of the pose interpolation."""
     if pose.shape[0] == 0:
         return None
     finite = np.all(np.isfinite(pose), axis=(1, 2))
+    row = finite & ~np.all(np.isclose(pose[:, 3, :], [0.0, 0.0, 0.0, 1.0]), axis=1)
+    if row.any():
+        i = int(np.argmax(row))
+        return (f"{name}: the last row of {int(row.sum())} of {row.size} poses is not [0, 0, 0, 1]: {name}[{i}] has "
+                f"{pose[i, 3].tolist()}")
     try:
         _check_rotations(name, np.where(finite[:, None, None], pose[:, :3, :3], np.eye(3)))
     except MetricsError as exc:
@@ -83,9 +89,7 @@ def _check_poses(name: str, pose) -> np.ndarray:
         raise MvsecGTError(f"{name}: expected shape (P, 4, 4), got {pose.shape}")
     if not np.all(np.isfinite(pose)):
         raise MvsecGTError(f"{name}: poses hold NaN/inf")
-    if pose.shape[0] and not np.allclose(pose[:, 3, :], [0.0, 0.0, 0.0, 1.0]):
-        raise MvsecGTError(f"{name}: the last row of every pose must be [0, 0, 0, 1]")
-    problem = _rotation_problem(name, pose)
+    problem = _rigid_problem(name, pose)
     if problem:
         raise MvsecGTError(problem)
     return pose
@@ -264,8 +268,9 @@ class MvsecGT:
         return self._ts("pose_ts", "pose")
 
     def poses(self) -> np.ndarray:
-        """(P, 4, 4) float64 ``T_world_cam`` (loop-closed ``pose``); MvsecGTError naming the file and key where the
-        rotation part of a pose without NaN/inf is not a rotation (orthonormal with det +1, within 1e-4)."""
+        """(P, 4, 4) float64 ``T_world_cam`` (loop-closed ``pose``); MvsecGTError naming the file and key where a
+        pose without NaN/inf is no rigid transform (a rotation part that is not orthonormal with det +1, within
+        1e-4, or a last row other than [0, 0, 0, 1])."""
         return self._read_poses("pose")
 
     @property
@@ -277,12 +282,13 @@ class MvsecGT:
         return self._read_poses("odometry")
 
     def _read_poses(self, key: str) -> np.ndarray:
-        """The poses of ``key``; an MvsecGTError naming the file and key where a finite pose's rotation part is
-        not a rotation (a pose holding NaN/inf is kept: no GT pose there, which the evaluation skips)."""
+        """The poses of ``key``; an MvsecGTError naming the file and key where a finite pose is no rigid transform
+        (:func:`_rigid_problem`; a pose holding NaN/inf is kept: no GT pose there, which the evaluation
+        skips)."""
         arr = np.asarray(self._dataset(key)[...], dtype=np.float64)
         if arr.ndim != 3 or arr.shape[1:] != (4, 4):
             raise MvsecGTError(f"{self.path}: {GT_PREFIX}/{key} has shape {arr.shape}, expected (P, 4, 4)")
-        problem = _rotation_problem(f"{GT_PREFIX}/{key}", arr)
+        problem = _rigid_problem(f"{GT_PREFIX}/{key}", arr)
         if problem:
             raise MvsecGTError(f"{self.path}: {problem}")
         return arr

@@ -652,11 +652,11 @@ def test_a_gt_pose_that_is_nan_leaves_out_its_windows_and_unsorted_pose_times_ar
     with pytest.raises(EvaluationError, match=r"seq_gt\.hdf5: davis/left/pose_ts is not strictly increasing"):
         run(seq, pred, tmp_path / "out2")
 
-def test_a_gt_pose_whose_rotation_is_no_rotation_is_refused(seq, tmp_path):
+def test_a_gt_pose_that_is_no_rigid_transform_is_refused(seq, tmp_path):
     """A GT pose whose rotation part is scaled (slerp projected it onto a rotation: scored without a word) or
-    reflected (scipy's bare ValueError, a traceback): an EvaluationError naming the GT file, the key and the pose,
-    and no metrics.json. (Refused, not skipped as a NaN pose is: NaN marks no GT there, a non-rotation a broken
-    file.)"""
+    reflected (scipy's bare ValueError, a traceback), or whose last row is not [0, 0, 0, 1]: an EvaluationError
+    naming the GT file, the key and the pose, and no metrics.json. (Refused, not skipped as a NaN pose is: NaN
+    marks no GT there, a non-rotation a broken file.)"""
     import h5py
 
     with MvsecData(seq["data"]) as d:
@@ -670,6 +670,12 @@ def test_a_gt_pose_whose_rotation_is_no_rotation_is_refused(seq, tmp_path):
                                                   r"rotations .*davis/left/pose\[3\]"):
             run(seq, pred, tmp_path / f"out{i}")
         assert not (tmp_path / f"out{i}" / "metrics.json").exists()
+    with h5py.File(seq["gt"], "r+") as f:  # (a bare MetricsError of the pose interpolation, naming no file)
+        f["davis/left/pose"][3] = gt_pose(seq["gt_ts"][3])
+        f["davis/left/pose"][4, 3, 0] = 0.5
+    with pytest.raises(EvaluationError, match=r"seq_gt\.hdf5: davis/left/pose: the last row of 1 of \d+ poses is not "
+                                              r"\[0, 0, 0, 1\]: davis/left/pose\[4\]"):
+        run(seq, pred, tmp_path / "out_row")
 
 
 def test_a_gt_depth_or_pose_key_of_another_length_is_an_evaluation_error(seq, tmp_path):

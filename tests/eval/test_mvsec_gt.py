@@ -151,6 +151,20 @@ def test_reader_refuses_a_pose_whose_rotation_is_none(tmp_path, rotation, measur
         gt.poses()
 
 
+def test_reader_refuses_a_pose_whose_last_row_is_not_0001(tmp_path):
+    """A finite GT pose whose last row is not [0, 0, 0, 1]: an error naming the file, the key and the pose (the
+    evaluation, cmax trajectory and cmax baseline stopped on a bare MetricsError "poses: last row must be ...")."""
+    d = sample(np.random.default_rng(6))
+    path = write_mvsec_gt(tmp_path / "l_gt.hdf5", **d)
+    with h5py.File(path, "r+") as f:
+        f["davis/left/pose"][0] = np.nan  # (no GT pose there: kept)
+        f["davis/left/pose"][2, 3] = [0.0, 0.0, 0.5, 1.0]
+    with MvsecGT(path) as gt, pytest.raises(MvsecGTError, match=r"l_gt\.hdf5: davis/left/pose: the last row of 1 of 4 "
+                                                                r"poses is not \[0, 0, 0, 1\]: davis/left/pose\[2\] "
+                                                                r"has \[0\.0, 0\.0, 0\.5, 1\.0\]"):
+        gt.poses()
+
+
 def test_writer_rejects_nan_flow(tmp_path):
     d = sample(np.random.default_rng(4))
     d["flow_dist"][1, 0, 2, 2] = np.nan
