@@ -412,6 +412,8 @@ def read_result(path: str | os.PathLike, load_flow: bool = True, extras=None) ->
             if flow_ds.ndim != 4 or flow_ds.shape[1] != 2 or flow_ds.shape[0] != k:
                 raise ResultFileError(f"{path}: flow_px_per_s has shape {flow_ds.shape}, expected "
                                       f"({k}, 2, H, W) for K={k} windows")
+            if flow_ds.dtype.kind not in "fiu":  # (read window by window later: a string failed there, unnamed)
+                raise ResultFileError(f"{path}: flow_px_per_s must hold numbers (float32 px/s), got {flow_ds.dtype}")
             cols = {}
             for name, dtype in {**_SCALAR_KEYS, **_OPTIONAL_KEYS}.items():
                 ds = f.get(name)
@@ -543,8 +545,10 @@ def read_window_array(path: str | os.PathLike, key: str, k: int) -> np.ndarray:
         ds = f.get(key)
         if not isinstance(ds, h5py.Dataset):
             raise ResultFileError(f"{path}: missing key {key!r}")
-        if not 0 <= int(k) < ds.shape[0]:
-            raise ResultFileError(f"{path}: {key}: window {k} outside [0, {ds.shape[0]})")
+        if ds.ndim < 1 or not 0 <= int(k) < ds.shape[0]:
+            raise ResultFileError(f"{path}: {key}: window {k} outside [0, {ds.shape[0] if ds.ndim else 0})")
+        if ds.dtype.kind not in "fiub":
+            raise ResultFileError(f"{path}: {key} must hold numbers, got {ds.dtype}")
         return np.asarray(ds[int(k)], dtype=np.float32)
 
 

@@ -272,6 +272,8 @@ def test_inconsistent_number_of_windows_is_named(tmp_path):
      "status must hold strings (variable-length bytes), got int64"),
     (lambda f: (f.__delitem__("seconds"), f.create_dataset("seconds", data=np.array([b"x"] * K))),
      "seconds must hold float64 numbers, got |S1"),
+    (lambda f: (f.__delitem__("flow_px_per_s"), f.create_dataset("flow_px_per_s", data=np.full((K, 2, H, W), b"x"))),
+     "flow_px_per_s must hold numbers (float32 px/s), got |S1"),
 ])
 def test_damaged_columns_and_settings_are_named(tmp_path, edit, message):
     """A result file whose settings or columns are damaged is a ResultFileError naming the file and the key (a
@@ -316,6 +318,19 @@ def test_a_newer_or_unknown_format_version_is_refused_and_a_missing_one_read(tmp
     with h5py.File(path, "a") as f:
         del f.attrs["format_version"]
     _assert_same(read_result(path), _result())
+
+
+def test_a_window_of_an_array_that_holds_no_numbers_is_named(tmp_path):
+    """read_window_array of an extra array of strings (or a scalar dataset) named neither file nor key (a bare
+    ValueError, or h5py's TypeError for the scalar)."""
+    path = write_result(tmp_path / "r.h5", _result())
+    with h5py.File(path, "a") as f:
+        f["note"] = np.array([b"a"] * K)
+        f["scalar"] = 1.0
+    with pytest.raises(ResultFileError, match=r"r\.h5: note must hold numbers, got \|S1"):
+        read_window_array(path, "note", 0)
+    with pytest.raises(ResultFileError, match=r"r\.h5: scalar: window 0 outside \[0, 0\)"):
+        read_window_array(path, "scalar", 0)
 
 
 def test_truncated_and_missing_files(tmp_path):
