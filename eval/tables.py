@@ -317,12 +317,34 @@ def _windows_evaluated(data: dict) -> int | None:
     return None
 
 
+def _check_format(path: Path, data: dict) -> None:
+    """TableError naming ``path`` where its ``format`` is not ``cmax evaluate``'s (another tool's metrics.json,
+    found by the recursive search) or its ``format_version`` is newer than the one these tables read (or is no
+    positive integer). A file without them (written by hand) is read as the current version."""
+    from eval.evaluate import METRICS_FORMAT, METRICS_VERSION
+
+    fmt = data.get("format")
+    if fmt is not None and fmt != METRICS_FORMAT:
+        raise TableError(f"{path}: format {fmt!r} is not a cmax evaluation's ({METRICS_FORMAT!r}); pass folders of "
+                         "cmax evaluate outputs")
+    if "format_version" not in data:
+        return
+    version = data["format_version"]
+    if isinstance(version, bool) or not isinstance(version, int) or version < 1:
+        raise TableError(f"{path}: format_version is {version!r}, not a format version (a positive integer; these "
+                         f"tables read format_version {METRICS_VERSION})")
+    if version > METRICS_VERSION:
+        raise TableError(f"{path}: format_version {version}: written by a newer cmax evaluate, and these tables read "
+                         f"format_version {METRICS_VERSION} (at most); tabulate it with that cmax, or a later one")
+
+
 def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Results:
     """Gather :class:`FlowRow` / :class:`EgomotionRow` / :class:`DepthRow` from every ``metrics.json``
     found (recursively) under ``dirs``; rows keep the order in which methods are first seen.
 
     Raises:
-        TableError: no metrics.json found, an unreadable file, a missing field, the same
+        TableError: no metrics.json found, an unreadable file, another ``format`` or a newer
+            ``format_version`` than :func:`eval.evaluate.evaluate_flow` writes, a missing field, the same
             (method, sequence, dt) twice, or flow results under different protocols (unless allowed).
     """
     files: list[Path] = []
@@ -349,6 +371,7 @@ def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Resu
             raise TableError(f"{path}: cannot read ({exc})") from exc
         if not isinstance(data, dict):
             raise TableError(f"{path}: top level must be an object")
+        _check_format(path, data)
         try:
             method = str(data.get("method") or path.parent.name)
             if "sequence" not in data:

@@ -150,6 +150,30 @@ def test_load_results_errors(tmp_path):
         load_results([tmp_path / "missing"])
 
 
+def test_another_format_or_a_newer_format_version_is_refused(tmp_path):
+    """A metrics.json of a newer cmax evaluate, or another tool's metrics.json found by the recursive search, was
+    tabulated without a word: a TableError naming the file and what it is; cmax evaluate's own and a hand-written
+    one (no format) are read."""
+    from eval.evaluate import METRICS_FORMAT, METRICS_VERSION
+
+    write(tmp_path / "a", **flow_entry("indoor_flying1", 1, 0.6, 0.1), format=METRICS_FORMAT,
+          format_version=METRICS_VERSION)
+    write(tmp_path / "b", **flow_entry("indoor_flying2", 1, 0.6, 0.1))
+    assert len(load_results([tmp_path / "a", tmp_path / "b"]).flow[0].results) == 2
+    for version, message in ((METRICS_VERSION + 1, rf"format_version {METRICS_VERSION + 1}: written by a newer cmax "
+                                                   rf"evaluate, and these tables read format_version "
+                                                   rf"{METRICS_VERSION} \(at most\)"),
+                             ("2", "format_version is '2', not a format version")):
+        write(tmp_path / "a", **flow_entry("indoor_flying1", 1, 0.6, 0.1), format=METRICS_FORMAT,
+              format_version=version)
+        with pytest.raises(TableError, match=rf"a/metrics\.json: {message}"):
+            load_results([tmp_path])
+    write(tmp_path / "a", **flow_entry("indoor_flying1", 1, 0.6, 0.1), format="lightning-metrics")
+    with pytest.raises(TableError, match=r"a/metrics\.json: format 'lightning-metrics' is not a cmax evaluation's "
+                                         r"\('cmax-metrics'\)"):
+        load_results([tmp_path])
+
+
 def test_write_text_atomic(tmp_path):
     path = write_text_atomic(tmp_path / "sub" / "t.md", "hello\n")
     assert path.read_text() == "hello\n"
