@@ -29,8 +29,8 @@ Windows that cannot be scored are kept in the per-window list with a status inst
 
 Input that is wrong for the whole run raises :class:`EvaluationError` (a ``ValueError``) naming the
 problem: missing files or keys, data / GT / prediction of different resolution, a prediction's
-``depth_m`` / ``inverse_depth`` / velocities of another per-window shape than (H, W) / (3,), data and GT of
-different sequences (non-overlapping times, or different names in ``X_data.hdf5`` / ``Y_gt.hdf5`` /
+``depth_m`` / ``inverse_depth`` / velocities of another per-window shape than (H, W) / (3,) or not numbers, data
+and GT of different sequences (non-overlapping times, or different names in ``X_data.hdf5`` / ``Y_gt.hdf5`` /
 the prediction's ``source_file``), prediction windows that are not the data's frame windows for the
 requested ``dt`` (the message names the offending window and the dt it does span), one frame window given
 twice, or GT flow (or depth) times that are not finite and strictly increasing.
@@ -359,6 +359,8 @@ class _Inputs:
                 want = ", ".join(str(int(s)) for s in (len(self.pred), *shape))
                 raise EvaluationError(f"{self.pred_path}: {key} has shape {tuple(arr.shape)}, expected ({want}) "
                                       f"(K windows{', H, W' if len(shape) == 2 else ', 3'})")
+            if arr is not None and arr.dtype.kind not in "fiu":  # (strings: numpy's bare ValueError in the scoring)
+                raise EvaluationError(f"{self.pred_path}: {key} must hold numbers, got {arr.dtype}")
 
         if check_names:
             problem = sequence_name_mismatch({"data": self.data_path, "GT": self.gt_path},

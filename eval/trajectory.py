@@ -72,6 +72,8 @@ def trajectory_from_result(result_path: str | os.PathLike, gt_path: str | os.Pat
             raise ValueError(f"{result_path}: {key}: missing key (a trajectory needs an egomotion result)")
         if res.extras[key].shape[1:] != (3,):
             raise ValueError(f"{result_path}: {key} has shape {res.extras[key].shape}, expected ({len(res)}, 3)")
+        if res.extras[key].dtype.kind not in "fiu":  # (strings: numpy's ValueError, naming neither file nor key)
+            raise ValueError(f"{result_path}: {key} must hold numbers, got {res.extras[key].dtype}")
     with MvsecGT(gt_path) as gt:  # (the poses are all it reads: the file is closed again)
         if not gt.has("pose"):
             raise ValueError(f"{gt_path}: davis/left/pose: missing key (the GT trajectory)")

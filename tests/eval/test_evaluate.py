@@ -286,6 +286,23 @@ def test_extra_arrays_of_another_shape_are_refused(seq, tmp_path, key, shape):
     assert not (tmp_path / "out" / "metrics.json").exists()
 
 
+@pytest.mark.parametrize("key", ["depth_m", "linear_velocity"])
+def test_extra_arrays_that_hold_no_numbers_are_refused(seq, tmp_path, key):
+    """A depth or velocity array of strings stopped the scoring on numpy's bare ValueError ("could not convert
+    string to float", a traceback): an EvaluationError naming the file, the key and the dtype."""
+    import h5py
+
+    extras = {"depth_m": np.full((16, H, W), 5.0), "angular_velocity_rad_per_s": np.zeros((16, 3)),
+              "linear_velocity": np.ones((16, 3))}
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V, extras=extras)
+    with h5py.File(pred, "r+") as f:
+        del f[key]
+        f[key] = np.full(extras[key].shape, b"x")
+    with pytest.raises(EvaluationError, match=rf"p\.h5: {key} must hold numbers, got \|S1"):
+        run(seq, pred, tmp_path / "out")
+    assert not (tmp_path / "out" / "metrics.json").exists()
+
+
 # ------------------------------------------------------------------------------------- flagged windows
 
 def test_flagged_windows(tmp_path):

@@ -160,6 +160,23 @@ def test_velocities_of_another_shape_name_the_file_and_key(tmp_path, key):
         trajectory_from_result(pred, small["gt"])
 
 
+def test_velocities_that_hold_no_numbers_name_the_file_and_key(tmp_path):
+    """(K, 3) velocities of strings: the file, the key and the dtype are named (numpy's "could not convert string to
+    float" named neither)."""
+    import h5py
+
+    from tests.eval.test_evaluate import make_pred, make_sequence
+
+    small = make_sequence(tmp_path)
+    extras = {"angular_velocity_rad_per_s": np.zeros((16, 3)), "linear_velocity": np.ones((16, 3))}
+    pred = make_pred(tmp_path / "p.h5", small["data"], 1, lambda k, t0, t1: np.zeros(2), extras=extras)
+    with h5py.File(pred, "r+") as f:
+        del f["linear_velocity"]
+        f["linear_velocity"] = np.full((16, 3), b"x")
+    with pytest.raises(ValueError, match=r"p\.h5: linear_velocity must hold numbers, got \|S1"):
+        trajectory_from_result(pred, small["gt"])
+
+
 def test_a_nan_gt_pose_restarts_the_chain_and_unsorted_pose_times_are_named(tmp_path):
     """A NaN GT pose: the windows interpolated from it are left out and the chain restarts after them (as after a
     flagged window); pose times that do not increase: an error naming the GT file (it named neither)."""
