@@ -372,6 +372,12 @@ class _Inputs:
             raise EvaluationError(f"{self.pred_path}: solved on the {pred_camera} camera, but the {camera} "
                                   f"camera is evaluated")
         pred_dt = self.pred.attrs.get("dt_frames")
+        if pred_dt is not None and (isinstance(pred_dt, bool)
+                                    or not isinstance(pred_dt, (int, float, np.integer, np.floating))
+                                    or not float(pred_dt).is_integer() or pred_dt < 1):
+            # (a string was int()'s bare ValueError, and 1.5 frames passed as 1)
+            raise EvaluationError(f"{self.pred_path}: attribute dt_frames is {pred_dt!r}, not a positive whole number "
+                                  "of frames")
         if pred_dt is not None and int(pred_dt) != int(dt):
             raise EvaluationError(f"{self.pred_path}: windows were made with dt = {pred_dt} frames "
                                   f"(attribute dt_frames), but dt = {dt} is evaluated")
@@ -950,12 +956,17 @@ def _window_figures(inp: _Inputs, records: dict, protocol, outdoor, out_dir: Pat
 
 # ------------------------------------------------------------------------------------------ runner
 
-def _warn_outside_flow_region(attrs: dict, region: np.ndarray, protocol: str) -> None:
+def _warn_outside_flow_region(attrs: dict, region: np.ndarray, protocol: str, pred_path: Path) -> None:
     """Warn where the protocol scores pixels outside the result's ``flow_region`` (``cmax predict``'s crop,
     with zero flow written outside it: ``flow_outside_region = "zero"``), which then count as zero flow."""
     box = attrs.get("flow_region")
     if box is None or attrs.get("flow_outside_region") != "zero":
         return
+    if (not isinstance(box, (list, tuple)) or len(box) != 4
+            or not all(isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)
+                    and math.isfinite(v) for v in box)):
+        # (a bare ValueError of the unpacking or int(), naming nothing)
+        raise EvaluationError(f"{pred_path}: attribute flow_region is {box!r}, not four numbers (x0, y0, w, h)")
     x0, y0, w, h = (int(v) for v in box)
     inside = np.zeros_like(region)
     inside[max(y0, 0):y0 + h, max(x0, 0):x0 + w] = True
@@ -1118,7 +1129,7 @@ def evaluate_flow(data_path, gt_path, pred_path, dt: int, protocol: str | FlowPr
             region = protocol.region_mask(inp.sensor_size, outdoor)
         except ProtocolError as exc:
             raise EvaluationError(f"protocol {protocol.name!r}: {exc}") from exc
-        _warn_outside_flow_region(inp.pred.attrs, region, protocol.name)
+        _warn_outside_flow_region(inp.pred.attrs, region, protocol.name, inp.pred_path)
         sec = None
         sec_info = None
         if section == "auto" and sequence in EVALUATED_SECTIONS:

@@ -303,6 +303,21 @@ def test_extra_arrays_that_hold_no_numbers_are_refused(seq, tmp_path, key):
     assert not (tmp_path / "out" / "metrics.json").exists()
 
 
+@pytest.mark.parametrize("attrs, message", [
+    ({"dt_frames": "x"}, "attribute dt_frames is 'x', not a positive whole number of frames"),
+    ({"dt_frames": 1.5}, "attribute dt_frames is 1.5, not a positive whole number of frames"),
+    ({"flow_region": [1, 2], "flow_outside_region": "zero"},
+     r"attribute flow_region is \[1, 2\], not four numbers \(x0, y0, w, h\)"),
+])
+def test_settings_of_the_wrong_kind_are_refused(seq, tmp_path, attrs, message):
+    """A result's dt_frames or flow_region of the wrong kind: an EvaluationError naming the file and the attribute
+    (a string dt_frames or a short flow_region was a bare ValueError, a traceback; 1.5 frames passed as 1)."""
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V, attrs={"method": "toy", **attrs})
+    with pytest.raises(EvaluationError, match=rf"p\.h5: {message}"):
+        run(seq, pred, tmp_path / "out")
+    assert not (tmp_path / "out" / "metrics.json").exists()
+
+
 # ------------------------------------------------------------------------------------- flagged windows
 
 def test_flagged_windows(tmp_path):
