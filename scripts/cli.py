@@ -259,10 +259,64 @@ def _with_settings(config, settings):
         raise CliError(f"--set: {exc}") from exc
 
 
-def _egomotion_solver(args, source):
-    """(solver, attrs) of an egomotion ``--method``; checks the calibration against the events."""
+def _set_item(settings, name: str):
+    """The ``--set`` item that sets the field ``name`` (the last of them, which wins), or None."""
+    for item in reversed(settings):
+        if item.partition("=")[0].strip() == name:
+            return item
+    return None
+
+
+def _given_as(args, name: str, option: str) -> str:
+    """How the command line gave the config field ``name``: ``--set 'name=VALUE'`` where a --set item set it
+    (the settings are applied after the other options), else its own ``option`` -- for an error that names
+    what the user typed."""
+    item = _set_item(args.settings, name)
+    return option if item is None else f"--set {item!r}"
+
+
+def _check_warm_chain(args, chain: int, given: str) -> None:
+    """The warm start's checks, of ``--warm-start L`` and of ``--set warm_chain=L`` alike (``given`` names
+    which): the egomotion methods only, chains of L >= 2 windows."""
+    if args.method not in ("egomotion", "stereo-egomotion"):
+        raise CliError(f"{given} applies to --method egomotion|stereo-egomotion")
+    if chain < 2:
+        raise CliError(f"{given}: warm-start chains of L >= 2 windows (each chain's first is solved cold), got "
+                       f"{chain}")
+
+
+def _check_patch_size(args, config, sensor_size) -> None:
+    """The patch size against the sensor, of ``--patch-size`` and of ``--set patch_size=...`` alike."""
+    h, w = sensor_size
+    if config.patch_size > max(h, w):
+        given = _given_as(args, "patch_size", f"--patch-size {config.patch_size}")
+        raise CliError(f"{given} is larger than the {h} x {w} sensor")
+
+
+def _solver_config(args):
+    """The method's config (``PatchFlowConfig`` / ``EgomotionConfig``) of the options and the ``--set`` items
+    (applied after them), a field set either way checked by its option's check (:func:`_check_warm_chain`;
+    the patch size needs the sensor: :func:`_check_patch_size`)."""
+    if args.method == "patch":
+        return _with_settings(PatchFlowConfig(patch_size=int(args.patch_size)), args.settings)
+    from cmax.egomotion import EgomotionConfig
+
+    config = EgomotionConfig() if args.rigid_init is None else EgomotionConfig(rigid_init=args.rigid_init)
+    if args.warm_start is not None:
+        _check_warm_chain(args, int(args.warm_start), "--warm-start")
+        config = dataclasses.replace(config, warm_chain=int(args.warm_start))
+    config = _with_settings(config, args.settings)
+    item = _set_item(args.settings, "warm_chain")
+    if item is not None and config.warm_chain != 0:  # (0: off, the config's default)
+        _check_warm_chain(args, config.warm_chain, f"--set {item!r}")
+    return config
+
+
+def _egomotion_solver(args, source, config=None):
+    """(solver, attrs) of an egomotion ``--method``; checks the calibration against the events. ``config``:
+    the method's :func:`_solver_config` (made here if None)."""
     from cmax.camera import CameraError
-    from cmax.egomotion import EgomotionConfig, EgomotionSolver, RotationSolver
+    from cmax.egomotion import EgomotionSolver, RotationSolver
     from cmax.flicker import FlickerFiltered
     from cmax.rectified import RectifiedEventSource, RectifiedSolver
     from cmax.stereo import StereoEgomotionSolver
@@ -306,10 +360,7 @@ def _egomotion_solver(args, source):
                                                                 sensor_size=canvas)
 
         cam = on_canvas(cam)
-        config = EgomotionConfig() if args.rigid_init is None else EgomotionConfig(rigid_init=args.rigid_init)
-        if args.warm_start is not None:
-            config = dataclasses.replace(config, warm_chain=int(args.warm_start))
-        config = _with_settings(config, args.settings)
+        config = _solver_config(args) if config is None else config
         attrs = {"solver": config.to_attrs(), "calibration_file": str(path.resolve())}
         gyro, estimate = _gyro_rotation(args, source, calib, camera_name) if args.gyro else (None, {})
         if gyro is not None:
@@ -577,12 +628,6 @@ def _check_solve_args(args) -> None:
         raise CliError("--calib applies to the egomotion methods (--method rotation|egomotion|stereo-egomotion)")
     if args.rigid_init is not None and args.method not in ("egomotion", "stereo-egomotion"):
         raise CliError("--rigid-init applies to --method egomotion|stereo-egomotion")
-    if args.warm_start is not None:
-        if args.method not in ("egomotion", "stereo-egomotion"):
-            raise CliError("--warm-start applies to --method egomotion|stereo-egomotion")
-        if args.warm_start < 2:
-            raise CliError(f"--warm-start L: chains of L >= 2 windows (each chain's first is solved cold), got "
-                           f"{args.warm_start}")
     if args.gyro and args.method not in ("egomotion", "stereo-egomotion"):
         raise CliError("--gyro applies to --method egomotion|stereo-egomotion (the rotation solve would only "
                        "return the gyroscope's rate)")
@@ -746,15 +791,15 @@ class _NeighbourRefiner:
 
 def _run_solve(args) -> int:
     _check_solve_args(args)
+    config = _solver_config(args)  # (before the input is read: its errors are the command line's)
     source, windows, input_attrs, note = _open_input(args)
     if note:
         print(f"cmax: note: {note}", file=sys.stderr)
     if len(windows) == 0:
         raise CliError(f"{args.events}: no window to solve ({source.num_events} events"
                        + (f", fewer than --window-events {args.window_events})" if args.window_events else ")"))
-    h, w = source.sensor_size
-    if args.method == "patch" and int(args.patch_size) > max(h, w):
-        raise CliError(f"--patch-size {args.patch_size} is larger than the {h} x {w} sensor")
+    if args.method == "patch":
+        _check_patch_size(args, config, source.sensor_size)
     if int(args.min_window_events) > source.num_events:
         print(f"cmax: note: --min-window-events {args.min_window_events} is more than the input's "
               f"{source.num_events} events: every window is solved on all of them", file=sys.stderr)
@@ -762,7 +807,6 @@ def _run_solve(args) -> int:
         print(f"cmax: note: {len(windows)} windows (one part file each until the run ends); check the window "
               "options' units (--window-ms is in milliseconds)", file=sys.stderr)
     if args.method == "patch":
-        config = _with_settings(PatchFlowConfig(patch_size=int(args.patch_size)), args.settings)
         solver = partial(solve_patch_flow, config=config)
         if args.flicker_filter:
             from cmax.flicker import FlickerFiltered
@@ -771,7 +815,7 @@ def _run_solve(args) -> int:
         method_attrs = {"method": "patch_flow", "solver": config.to_attrs()}
         min_events = config.min_events
     else:
-        solver, method_attrs = _egomotion_solver(args, source)
+        solver, method_attrs = _egomotion_solver(args, source, config)
         # the table row's name: a gyro-aided solve is another method than the vision one
         method_attrs["method"] = args.method.replace("-", "_") + ("_gyro" if args.gyro else "")
         min_events = method_attrs["solver"]["min_events"]

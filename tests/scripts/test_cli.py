@@ -351,6 +351,15 @@ def _float32_npz(tmp_path):
         (_float32_npz, [], "f32.npz: t: times stored as float32 are 128 s apart at t = 1.5e+09; store them as "
                            "float64 seconds or integer microseconds (the windows' event timing is lost)"),
         (lambda p: _npz(p), ["--patch-size", "1000"], "--patch-size 1000 is larger than the 48 x 64 sensor"),
+        # a --set of a field that has an option of its own gets that option's checks
+        (lambda p: _npz(p), ["--set", "patch_size=1000"], "--set 'patch_size=1000' is larger than the 48 x 64 sensor"),
+        (lambda p: _npz(p), ["--patch-size", "8", "--set", "patch_size=1000"], "--set 'patch_size=1000' is larger"),
+        (lambda p: _npz(p), ["--method", "rotation", "--set", "warm_chain=4"],
+         "--set 'warm_chain=4' applies to --method egomotion|stereo-egomotion"),
+        (lambda p: _npz(p), ["--method", "egomotion", "--set", "warm_chain=1"],
+         "--set 'warm_chain=1': warm-start chains of L >= 2 windows"),
+        (lambda p: _npz(p), ["--method", "egomotion", "--warm-start", "-1"],
+         "--warm-start: warm-start chains of L >= 2"),
         (lambda p: p / "events.txt", [], "EVENTS must be an MVSEC"),
         (lambda p: _npz(p), ["--window-ms", "0"], "--window-ms must be a positive number"),
         (lambda p: _npz(p), ["--window-ms", "-5"], "--window-ms must be a positive number"),
