@@ -190,7 +190,7 @@ def _add_solve(p: argparse.ArgumentParser) -> None:
                         "gyroscope (davis/<camera>/imu, its mean over the window, turned into the camera frame "
                         "by the calibration's T_cam_imu and, with --rectify, its rectification), held fixed: "
                         "only the linear velocity and the depth are solved (cmax.gyro); windows the IMU "
-                        "does not cover are flagged no_gyro")
+                        "does not cover are flagged no_gyro (a run in which it covers none exits 1)")
     p.add_argument("--gyro-imu", choices=("left", "right"), default=None,
                    help="with --gyro: the DAVIS whose IMU is read (davis/<gyro-imu>/imu; default the solved "
                         "camera's). Kalibr's camchain-imucam gives every camera's T_cam_imu relative to the one "
@@ -873,7 +873,39 @@ def _run_solve(args) -> int:
         print(f"cmax: error: the solver failed on every window (the first, window {k}: {status}); "
               f"the failed windows are in {report.path}", file=sys.stderr)
         return 1
+    if args.gyro and s["status_counts"].get("no_gyro") and not any(_had_gyro(st) for st in result.status):
+        print(f"cmax: error: {_no_gyro_message(solver, result)}; the flagged windows are in {report.path}",
+              file=sys.stderr)
+        return 1
     return 0
+
+
+#: Statuses of windows flagged before a solver asks the rotation source (their events), or failed: they say
+#: nothing of whether the gyroscope covers them.
+_FLAGGED_BEFORE_GYRO = frozenset({"zero_duration", "too_few_events", "too_few_pixels", "invalid_events", "error"})
+
+
+def _had_gyro(status: str) -> bool:
+    """Whether a window of a ``--gyro`` run was solved with the gyroscope's rate (any status but ``no_gyro``
+    and the flags of :data:`_FLAGGED_BEFORE_GYRO`)."""
+    from cmax.gyro import NO_GYRO
+
+    return status != NO_GYRO and status.split(":")[0] not in _FLAGGED_BEFORE_GYRO
+
+
+def _no_gyro_message(solver, result) -> str:
+    """What a ``--gyro`` run none of whose windows the IMU covered says: the two spans, on the camera's clock."""
+    from cmax.gyro import NO_GYRO
+
+    gyro = _mono_core(solver).rotation_source
+    n = sum(st == NO_GYRO for st in result.status)
+    a, b = float(gyro.ts[0]) - gyro.time_shift_s, float(gyro.ts[-1]) - gyro.time_shift_s
+    shift = f" with timeshift_cam_imu {gyro.time_shift_s:g} s" if gyro.time_shift_s else ""
+    others = ", the others for their events" if n < len(result) else ""
+    return (f"--gyro: the IMU's samples cover none of the windows ({n} of {len(result)} flagged no_gyro{others}): "
+            f"the samples span {a:.6g} to {b:.6g} s{shift}, the windows "
+            f"{float(np.min(result.t0_s)):.6g} to {float(np.max(result.t1_s)):.6g} s (an IMU on another clock, or "
+            "times in other units?)")
 
 
 def _print_contrast(source, result) -> None:

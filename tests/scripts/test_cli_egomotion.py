@@ -760,3 +760,28 @@ def test_gyro_errors_of_the_imu_name_the_file_and_its_keys(sim, tmp_path, capsys
     assert rc == 2 and f"cmax: error: --gyro: {data}: davis/left/imu, imu_ts: ts: times must increase strictly " \
                        "(ts[10] = " in err and "np.float64" not in err, err
     assert not out.exists() and not (tmp_path / "r.h5.parts").exists()
+
+
+def test_gyro_that_covers_no_window_fails_the_run(sim, tmp_path, capsys):
+    """An IMU on another clock (its samples 1000 s after the events): every window is flagged no_gyro, and the
+    run says so and exits 1, as a run whose every window failed does (it exited 0, as if it had worked); the
+    flagged windows are kept in the result file."""
+    def shift(f):
+        f["davis/left/imu_ts"][:] = f["davis/left/imu_ts"][:] + 1000.0
+
+    data = _copy_with(sim["data"], tmp_path / "late_data.hdf5", shift)
+    out = tmp_path / "r.h5"
+    rc, stdout, err = cli(capsys, "solve", data, "--out", out, "--method", "egomotion", "--calib", sim["calib_dir"],
+                          "--no-progress", "--frame-step", 6, "--gyro")
+    res = read_result(out, load_flow=False)
+    assert rc == 1 and set(res.status) == {"no_gyro"}, err
+    assert f"flagged {len(res)} (no_gyro: {len(res)})" in stdout
+    line = err.strip().splitlines()[-1]
+    assert line.startswith(f"cmax: error: --gyro: the IMU's samples cover none of the windows ({len(res)} of "
+                           f"{len(res)} flagged no_gyro"), err
+    assert (f"flagged no_gyro): the samples span 2000 to 2000.3 s, the windows {res.t0_s.min():.6g} to "
+            f"{res.t1_s.max():.6g} s (an IMU on another clock") in line and f"the flagged windows are in {out}" in line
+    # windows flagged for their events (before the gyro is asked) do not count as covered
+    rc, _, err = cli(capsys, "solve", data, "--out", tmp_path / "few.h5", "--method", "egomotion", "--calib",
+                     sim["calib_dir"], "--no-progress", "--frame-step", 6, "--gyro", "--set", "min_events=100000000")
+    assert rc == 0 and "cover none" not in err, err  # no window asked the gyro: nothing said of it
