@@ -23,7 +23,9 @@ __all__ = [
     "Events",
     "EventValuesError",
     "EventsError",
+    "MAX_GUESSED_TIME_S",
     "MAX_WINDOWS",
+    "TIME_UNITS",
     "check_window",
     "from_arrays",
     "from_mvsec",
@@ -235,20 +237,57 @@ def _convert_polarity(p) -> np.ndarray:
     )
 
 
+#: Seconds per time unit (``time_unit`` of the readers).
+TIME_UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
+#: The latest time, in seconds from 1970 (about the year 5100), that the guessed unit of times without one
+#: (integers: microseconds, floats: seconds) may give: beyond it the times are in a finer unit, refused as
+#: such (epoch nanoseconds read as microseconds are 1e11 s or more after 1973; a clock in microseconds or
+#: seconds stays below it for 3,000 years).
+MAX_GUESSED_TIME_S = 1e11
+_PLAUSIBLE_TIME_S = 1e10  # (the year 2286: a reading in another unit that lands below it is suggested)
+_YEAR_S = 365.25 * 86400.0
+
+
 def _convert_time(t, time_unit: str | None) -> np.ndarray:
     t = np.asarray(t)
     if not np.issubdtype(t.dtype, np.number):
         raise EventsError(f"time has a non-numeric dtype {t.dtype}")
-    if time_unit is None:
+    guessed = time_unit is None
+    if guessed:
         time_unit = "us" if np.issubdtype(t.dtype, np.integer) else "s"
-    scale = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
+    scale = TIME_UNITS
     if time_unit not in scale:
         raise EventsError(f"unknown time unit {time_unit!r}; use one of {sorted(scale)}")
-    if time_unit == "s":
-        return t.astype(np.float64)
     # Integer microseconds: subtract nothing (absolute times stay absolute); float64 keeps
     # microsecond resolution for about 285 years of seconds.
-    return t.astype(np.float64) * scale[time_unit]
+    seconds = t.astype(np.float64) if time_unit == "s" else t.astype(np.float64) * scale[time_unit]
+    if guessed:
+        _check_guessed_unit(t, seconds, time_unit)
+    return seconds
+
+
+def _check_guessed_unit(t: np.ndarray, seconds: np.ndarray, unit: str) -> None:
+    """An :class:`EventsError` where times read in the ``unit`` guessed for their dtype would lie beyond
+    :data:`MAX_GUESSED_TIME_S` (integer nanoseconds read as microseconds: centuries past now), naming the
+    finer unit they read plausibly in; the caller's ``time_unit`` is then needed."""
+    finite = np.abs(seconds[np.isfinite(seconds)])
+    if not finite.size or not float(finite.max()) > MAX_GUESSED_TIME_S:
+        return
+    latest = float(finite.max())
+    raw = latest / TIME_UNITS[unit]
+    kind = "integers" if np.issubdtype(t.dtype, np.integer) else "floating-point times"
+    finer = [u for u, f in TIME_UNITS.items() if f < TIME_UNITS[unit] and raw * f <= _PLAUSIBLE_TIME_S]
+    if finer:  # the coarsest that fits
+        u = max(finer, key=TIME_UNITS.get)
+        there = raw * TIME_UNITS[u]
+        hint = (f"; as {u} they reach {there:.6g} s (the year {1970 + there / _YEAR_S:.0f}): give the unit "
+                f"(time_unit={u!r}; cmax solve --time-unit {u})")
+    else:
+        hint = "; give their unit (time_unit; cmax solve --time-unit)"
+    years = latest / _YEAR_S
+    raise EventsError(f"t: times up to {raw:.6g}, read as {unit} (the unit assumed for {kind}), reach {latest:.3g} s, "
+                      f"{f'{years:,.0f}' if years < 1e9 else f'{years:.3g}'} years after 1970: they are in another "
+                      f"unit{hint}")
 
 
 def from_arrays(x, y, t, p, sensor_size: tuple[int, int] | None = None, *,
@@ -390,7 +429,7 @@ def _check_time_resolution(path: Path, t: np.ndarray, time_unit: str | None) -> 
     largest time (every event in one window of no duration), a warning above :data:`TIME_STEP_WARN_S`."""
     if not (t.dtype.kind == "f" and t.dtype.itemsize < 8 and t.size):
         return
-    scale = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}.get("s" if time_unit is None else time_unit)
+    scale = TIME_UNITS.get("s" if time_unit is None else time_unit)
     if scale is None:  # (an unknown unit: from_arrays names it)
         return
     t_max, step = float_time_step(t.dtype, [t.min(), t.max()], scale)

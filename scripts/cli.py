@@ -8,7 +8,8 @@ entry. Errors from bad input print one line ``cmax: error: ...`` and exit with s
 * an MVSEC ``*_data.hdf5``: windows from grayscale frame i to i + dt (``--dt``), ``--camera``;
 * an ``.npz`` with arrays t, x, y, p: consecutive windows of ``--window-ms`` (default 30) or of
   ``--window-events`` events. Its sensor size comes from ``--sensor-size``, the file, or else the
-  largest coordinates (reported).
+  largest coordinates (reported); its integer t is microseconds, floating-point t seconds, unless
+  ``--time-unit s|ms|us|ns`` says otherwise (times that would lie centuries past now are refused).
 
 ``--method rotation|egomotion|stereo-egomotion --calib DIR_or_YAML`` solves egomotion instead
 (:mod:`cmax.egomotion`, :mod:`cmax.stereo`): the result file gains ``angular_velocity_rad_per_s``,
@@ -68,7 +69,7 @@ from cmax import interrupts
 from cmax.atomic import DISK_FULL
 from cmax.driver import DriverError, InMemorySource, parts_dir_for, run_windows, windows_by_count, windows_by_time
 from cmax.egomotion import RIGID_INITS
-from cmax.events import EventsError, load_npz
+from cmax.events import TIME_UNITS, EventsError, load_npz
 from cmax.mvsec import MvsecData, MvsecFormatError
 from cmax.patch_flow import PatchFlowConfig, solve_patch_flow
 from cmax.result_file import (
@@ -122,6 +123,9 @@ def _add_solve(p: argparse.ArgumentParser) -> None:
                         "(the flow in px/s is then estimated over that longer time); default 0: off")
     p.add_argument("--sensor-size", type=int, nargs=2, default=None, metavar=("H", "W"),
                    help="sensor height and width; checked against the file")
+    p.add_argument("--time-unit", choices=tuple(TIME_UNITS), default=None,
+                   help=".npz: the unit of its t (default: integers microseconds, floating-point values seconds; "
+                        "times that read as centuries past now in that unit are refused, naming the one they fit)")
     p.add_argument("--no-progress", action="store_true", help=_NO_PROGRESS_HELP)
     p.add_argument("--figure", default=None, metavar="FIG.png",
                    help="write a before/after figure of warped events for a few windows")
@@ -696,6 +700,8 @@ def _open_input(args):
     path = Path(args.events)
     suffix = path.suffix.lower()
     if suffix in _MVSEC_SUFFIXES:
+        if args.time_unit is not None:
+            raise CliError("--time-unit applies to .npz input (an MVSEC file's times are float seconds)")
         if args.window_ms is not None:
             raise CliError("an MVSEC file is split at its grayscale frames (--dt) or into windows of "
                            "--window-events events; --window-ms applies to .npz input")
@@ -727,12 +733,13 @@ def _open_input(args):
             if value is not None:
                 raise CliError(f"{flag} applies to MVSEC .hdf5 input, not to an .npz")
         note = None
-        events = load_npz(path, None if args.sensor_size is None else tuple(args.sensor_size))
+        events = load_npz(path, None if args.sensor_size is None else tuple(args.sensor_size),
+                          time_unit=args.time_unit)
         if events.sensor_size is None:
             if len(events) == 0:
                 raise CliError(f"{path}: no events")
             size = (int(math.ceil(float(events.y.max()) + 0.5)), int(math.ceil(float(events.x.max()) + 0.5)))
-            events = load_npz(path, size)
+            events = load_npz(path, size, time_unit=args.time_unit)
             note = (f"sensor size {size[0]}x{size[1]} (H x W) inferred from the largest coordinates; "
                     "give --sensor-size to set it")
         if args.window_events is not None:
@@ -742,6 +749,8 @@ def _open_input(args):
             window_ms = 30.0 if args.window_ms is None else float(args.window_ms)
             windows = windows_by_time(events, window_ms * 1e-3)
             attrs = {"windowing": "time", "window_ms": window_ms}
+        if args.time_unit is not None:  # (only when given: a resume of an earlier run's result still matches)
+            attrs["time_unit"] = args.time_unit
         return InMemorySource(events), windows, {"input_format": "npz", **attrs}, note
     raise CliError(f"EVENTS must be an MVSEC *_data.hdf5 (.hdf5, .h5) or an .npz with t, x, y, p; "
                    f"got {str(path)!r}")

@@ -65,6 +65,36 @@ def test_from_arrays_time_units():
         E.from_arrays([0], [0], [1], [1], time_unit="minutes")
 
 
+def test_times_centuries_past_now_in_the_assumed_unit_are_refused(tmp_path):
+    """Integer epoch nanoseconds were read as microseconds (50,000 years after 1970, no error); times that
+    the unit assumed for their dtype puts beyond MAX_GUESSED_TIME_S are refused, naming the unit they fit;
+    a time_unit given reads them, and microsecond and second clocks of now are read as before."""
+    t_ns = 1_600_000_000_000_000_000 + np.array([0, 250_000, 2_000_000], dtype=np.int64)
+    with pytest.raises(EventsError) as info:
+        E.from_arrays([0, 1, 2], [0, 0, 0], t_ns, [1, 0, 1])
+    assert str(info.value) == (
+        "t: times up to 1.6e+18, read as us (the unit assumed for integers), reach 1.6e+12 s, 50,701 years after "
+        "1970: they are in another unit; as ns they reach 1.6e+09 s (the year 2021): give the unit "
+        "(time_unit='ns'; cmax solve --time-unit ns)")
+    ev = E.from_arrays([0, 1, 2], [0, 0, 0], t_ns, [1, 0, 1], time_unit="ns")
+    np.testing.assert_allclose(ev.t - 1.6e9, [0.0, 2.5e-4, 2e-3], atol=1e-6)
+    with pytest.raises(EventsError, match=r"read as s \(the unit assumed for floating-point times\).*as us they "
+                                          r"reach 1\.7e\+09 s"):
+        E.from_arrays([0], [0], np.array([1.7e15]), [1])  # float microseconds
+    path = tmp_path / "ns.npz"
+    np.savez(path, t=t_ns, x=np.array([0, 1, 2]), y=np.zeros(3), p=np.ones(3))
+    with pytest.raises(EventsError, match=f"^{re.escape(str(path))}: t: times up to 1.6e\\+18, read as us"):
+        E.load_npz(path)
+    assert E.load_npz(path, time_unit="ns").t[0] == pytest.approx(1.6e9)
+    # microseconds and seconds of a clock of now, the largest times either reads (int64), still fine
+    assert E.from_arrays([0], [0], np.array([1_589_163_147_368_868]), [1]).t[0] == pytest.approx(1589163147.368868)
+    assert E.from_arrays([0], [0], np.array([1.7e9]), [1]).t[0] == 1.7e9
+    assert E.from_arrays([0], [0], np.array([10**17]), [1]).t[0] == pytest.approx(1e11)  # the limit itself
+    with pytest.raises(EventsError, match="give their unit"):  # no finer unit fits: none is named
+        E.from_arrays([0], [0], np.array([1e30]), [1])
+    assert E.load_npz(DATA).t[0] == pytest.approx(1589163147.368868)  # the bundled recording, microseconds
+
+
 def test_from_mvsec():
     x, y, t, p = _arrays(8)
     arr = np.stack([x, y, t, p.astype(float)], axis=1)

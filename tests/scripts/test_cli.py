@@ -334,6 +334,15 @@ def _float32_times(tmp_path):
     return path
 
 
+def _ns_npz(tmp_path, name="ns.npz"):
+    """The events of :func:`_npz` with epoch nanoseconds as t (int64)."""
+    x, y, t, p = _moving_events()
+    path = tmp_path / name
+    np.savez(path, t=1_600_000_000_000_000_000 + (t * 1e9).astype(np.int64), x=x, y=y, p=p,
+             sensor_size=np.array([H, W]))
+    return path
+
+
 def _float32_npz(tmp_path):
     x, y, t, p = _moving_events()
     path = tmp_path / "f32.npz"
@@ -351,6 +360,10 @@ def _float32_npz(tmp_path):
         (_float32_npz, [], "f32.npz: t: times stored as float32 are 128 s apart at t = 1.5e+09; store them as "
                            "float64 seconds or integer microseconds (the windows' event timing is lost)"),
         (lambda p: _npz(p), ["--patch-size", "1000"], "--patch-size 1000 is larger than the 48 x 64 sensor"),
+        (_ns_npz, [], "ns.npz: t: times up to 1.6e+18, read as us (the unit assumed for integers), reach 1.6e+12 s, "
+                      "50,701 years after 1970: they are in another unit; as ns they reach 1.6e+09 s (the year "
+                      "2021): give the unit (time_unit='ns'; cmax solve --time-unit ns)"),
+        (lambda p: _mvsec(p)[0], ["--time-unit", "us"], "--time-unit applies to .npz input"),
         # a --set of a field that has an option of its own gets that option's checks
         (lambda p: _npz(p), ["--set", "patch_size=1000"], "--set 'patch_size=1000' is larger than the 48 x 64 sensor"),
         (lambda p: _npz(p), ["--patch-size", "8", "--set", "patch_size=1000"], "--set 'patch_size=1000' is larger"),
@@ -388,6 +401,21 @@ def test_bad_input_one_line_status_2(tmp_path, capsys, make, extra, message):
     assert len(lines) == 1 and lines[0].startswith("cmax: error: "), err
     assert message in lines[0]
     assert "Traceback" not in err and not (tmp_path / "out.h5").exists()
+
+
+def test_time_unit_reads_an_npz_of_nanoseconds(tmp_path, capsys):
+    """--time-unit ns solves the epoch-nanosecond file the default reading refuses (as microseconds it made 3000
+    windows of about one event, each flagged too_few_events, and exited 0), recorded in the result."""
+    src = _ns_npz(tmp_path)
+    out = tmp_path / "r.h5"
+    rc, _, err = _run(capsys, src, "--out", out, "--time-unit", "ns")
+    assert rc == 0, err
+    r = read_result(out, load_flow=False)
+    assert len(r) == 3 and r.num_events.sum() == 3000 and r.attrs["time_unit"] == "ns"
+    assert r.t0_s[0] == pytest.approx(1.6e9)
+    rc = main(["info", str(src)])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.startswith(f"cmax: error: {src}: t: times up to 1.6e+18, read as us"), err
 
 
 def test_a_calibration_that_is_not_text_is_a_one_line_error(tmp_path, capsys):
