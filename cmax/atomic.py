@@ -26,7 +26,8 @@ from contextlib import contextmanager
 from pathlib import Path
 
 __all__ = ["DISK_FULL", "STALE_AFTER_S", "atomic_path", "commit_temp", "discard_temp", "free_bytes", "host_tag",
-           "make_temp", "remove_stale_temps", "require_free", "sweep_once", "temp_prefix", "write_text_atomic"]
+           "make_temp", "read_only", "refuse_read_only", "remove_stale_temps", "require_free", "sweep_once",
+           "temp_prefix", "write_text_atomic"]
 
 
 def _read_umask() -> int:
@@ -129,21 +130,59 @@ def sweep_once(folder: str | os.PathLike) -> None:
         _SWEPT.add(key)
 
 
+def _statvfs(path):
+    """``os.statvfs(path)``, or None where the platform has none (the mount flags' one source)."""
+    statvfs = getattr(os, "statvfs", None)
+    return None if statvfs is None else statvfs(path)
+
+
+def _existing(path: str | os.PathLike) -> Path:
+    """``path``, or its nearest folder that exists: the file system that holds (or would hold) it."""
+    where = Path(path).absolute()
+    while not where.exists() and where != where.parent:  # (exists() raises for an unsearchable folder)
+        where = where.parent
+    return where
+
+
+def read_only(path: str | os.PathLike) -> bool:
+    """Whether the file system that holds (or would hold) ``path`` is mounted read-only (False where that
+    cannot be told)."""
+    try:
+        st = _statvfs(_existing(path))
+    except OSError:
+        return False
+    return st is not None and bool(st.f_flag & getattr(os, "ST_RDONLY", 1))
+
+
 def free_bytes(path: str | os.PathLike) -> int | None:
     """Bytes free for this user on the disk that holds (or would hold) ``path``, or None where it cannot
-    be told."""
+    be told: a file system that reports no size at all (a virtual one, ``/proc``, some FUSE mounts: its
+    "0 free" is no measure), or one mounted read-only (its free space is not what stops a write:
+    :func:`refuse_read_only` says what does)."""
     try:
-        where = Path(path).absolute()
-        while not where.exists() and where != where.parent:  # (exists() raises for an unsearchable folder)
-            where = where.parent
-        return int(shutil.disk_usage(where).free)
+        where = _existing(path)
+        usage = shutil.disk_usage(where)
     except OSError:
         return None
+    if usage.total == 0 or read_only(where):
+        return None
+    return int(usage.free)
+
+
+def refuse_read_only(path: str | os.PathLike, what: str) -> None:
+    """``OSError(EROFS)`` naming ``path`` and ``what`` was to be written there where its file system is
+    mounted read-only: said so before a write, not as "0 GB free" or an error of the library writing."""
+    if read_only(path):
+        raise OSError(errno.EROFS, f"{path}: {what} cannot be written there: the file system of "
+                                   f"{_existing(path)} is mounted read-only")
 
 
 def require_free(path: str | os.PathLike, nbytes: int, what: str) -> None:
     """``OSError(ENOSPC)`` naming ``path`` where its disk has fewer than ``nbytes`` free: checked before a
-    write that HDF5 or torch would fail badly (a crash, or an error that names no file) on a full disk."""
+    write that HDF5 or torch would fail badly (a crash, or an error that names no file) on a full disk
+    (``OSError(EROFS)`` where it is mounted read-only: :func:`refuse_read_only`; no check where the free
+    space cannot be told: :func:`free_bytes`)."""
+    refuse_read_only(path, what)
     free = free_bytes(path)
     if free is not None and nbytes > free:
         raise OSError(errno.ENOSPC, f"{path}: {what} needs up to {nbytes / 1e9:.3g} GB, but its disk has "

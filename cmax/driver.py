@@ -64,7 +64,7 @@ import numpy as np
 from tqdm import tqdm
 
 from . import interrupts
-from .atomic import atomic_path, free_bytes, sweep_once, write_text_atomic
+from .atomic import atomic_path, free_bytes, refuse_read_only, sweep_once, write_text_atomic
 from .events import Events, EventsError, EventValuesError
 from .result_file import ResultFileError, ResultWriter, WindowRecord, read_result, to_jsonable
 
@@ -525,7 +525,11 @@ def _open_parts(out: Path, windows: list[Window], sensor_size, attrs: dict, resu
     fresh = not parts.exists()
     if fresh:
         _check_space(parts, len(windows), len(windows), sensor_size)
-        parts.mkdir(parents=True)
+        try:
+            parts.mkdir(parents=True)
+        except OSError as exc:  # (/proc says ENOENT: the folder it cannot make is named, as such)
+            raise OSError(exc.errno, f"{parts}: the run's parts folder cannot be made there "
+                                     f"({exc.strerror or exc})") from exc
         write_text_atomic(manifest_path, json.dumps(manifest))
 
     done_ks = set()
@@ -550,7 +554,8 @@ def _check_space(parts: Path, n: int, total: int, sensor_size) -> None:
     of ``parts``: found before the first window, not when the disk is full."""
     for folder in (parts.parent, parts):  # the room a killed run's temporaries took is free again first
         sweep_once(folder)
-    free = free_bytes(parts)
+    refuse_read_only(parts, "the run's part files and result")
+    free = free_bytes(parts)  # (None where it cannot be told, a virtual file system: no check)
     per = 2 * int(sensor_size[0]) * int(sensor_size[1]) * 4
     need = (n + total) * per
     if free is not None and need > free:

@@ -83,3 +83,35 @@ def test_a_full_disk_names_the_file_being_written(tmp_path):
         with atomic_path(target):
             raise OSError(errno.ENOSPC, "No space left on device")  # as numpy's write to an open file says it
     assert e.value.errno == errno.ENOSPC and list(tmp_path.iterdir()) == []
+
+
+def test_a_read_only_or_virtual_file_system_is_not_said_to_be_full(tmp_path, monkeypatch):
+    """A read-only mount (statvfs's ST_RDONLY) and a file system that reports no size (a virtual one: /proc)
+    were both said to have "0 GB free": the first is now refused as read-only, the second left unchecked."""
+    import errno
+    import shutil
+    from types import SimpleNamespace
+
+    import cmax.atomic as atomic
+
+    flags = {"f_flag": 0}
+    monkeypatch.setattr(atomic, "_statvfs", lambda path: SimpleNamespace(**flags))
+    real = shutil.disk_usage
+    monkeypatch.setattr(atomic.shutil, "disk_usage", lambda path: real(path)._replace(free=0))
+    target = tmp_path / "sub" / "r.h5"
+    with pytest.raises(OSError, match="needs up to 1e-06 GB, but its disk has 0 GB free"):  # a full disk: as before
+        atomic.require_free(target, 1000, "the result file")
+    flags["f_flag"] = os.ST_RDONLY
+    assert atomic.read_only(target) and atomic.free_bytes(target) is None
+    with pytest.raises(OSError) as e:
+        atomic.require_free(target, 1000, "the result file")
+    assert e.value.errno == errno.EROFS and str(e.value) == (
+        f"[Errno {errno.EROFS}] {target}: the result file cannot be written there: the file system of {tmp_path} is "
+        "mounted read-only")
+    flags["f_flag"] = 0
+    monkeypatch.setattr(atomic.shutil, "disk_usage", lambda path: real(path)._replace(total=0, used=0, free=0))
+    assert not atomic.read_only(target) and atomic.free_bytes(target) is None  # no size: cannot be told
+    atomic.require_free(target, 1000, "the result file")  # not checked
+    monkeypatch.undo()
+    if os.path.isdir("/proc/self"):  # a real virtual file system: no size, and not read-only
+        assert atomic.free_bytes("/proc/self/r.h5") is None

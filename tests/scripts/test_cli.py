@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import re
 import subprocess
 import sys
@@ -539,6 +540,28 @@ def test_running_out_of_memory_says_what_was_kept(tmp_path, capsys, monkeypatch)
     assert rc == 2 and err.startswith("cmax: error: out of memory (an allocation failed); nothing was written; run "
                                       "again with less to hold"), err
     assert not out.exists() or not any(out.iterdir())
+
+
+def test_an_output_file_system_that_cannot_be_written_is_said_so(tmp_path, capsys, monkeypatch):
+    """A read-only mount is refused as such, before any window (it was "the disk has 0 GB free"); on a virtual
+    file system (no size: /proc) the free space is not checked, and the folder that cannot be made is named."""
+    import errno
+    from types import SimpleNamespace
+
+    import cmax.atomic
+
+    src = _npz(tmp_path)
+    out = tmp_path / "ro" / "r.h5"
+    monkeypatch.setattr(cmax.atomic, "_statvfs", lambda path: SimpleNamespace(f_flag=os.ST_RDONLY))
+    rc, _, err = _run(capsys, src, "--out", out)
+    assert rc == 2 and err == (f"cmax: error: [Errno {errno.EROFS}] {out}.parts: the run's part files and result "
+                               f"cannot be written there: the file system of {tmp_path} is mounted read-only\n"), err
+    assert not (tmp_path / "ro").exists()
+    monkeypatch.undo()
+    if Path("/proc/self").is_dir():
+        rc, _, err = _run(capsys, src, "--out", "/proc/self/r.h5")
+        assert rc == 2 and "GB free" not in err and err.startswith(
+            "cmax: error: [Errno 2] /proc/self/r.h5.parts: the run's parts folder cannot be made there"), err
 
 
 def test_real_recording_every_window_with_min_window_events(tmp_path, capsys):
