@@ -223,7 +223,7 @@ def _convert_polarity(p) -> np.ndarray:
         return np.where(p, 1, -1).astype(np.int8)
     if p.size == 0:
         return p.astype(np.int8)
-    if not np.issubdtype(p.dtype, np.number):
+    if not np.issubdtype(p.dtype, np.number) or np.issubdtype(p.dtype, np.complexfloating):
         raise EventsError(f"polarity has a non-numeric dtype {p.dtype}")
     if not np.all(np.isfinite(p)):
         raise EventValuesError("polarity holds NaN/inf")
@@ -250,8 +250,9 @@ _YEAR_S = 365.25 * 86400.0
 
 def _convert_time(t, time_unit: str | None) -> np.ndarray:
     t = np.asarray(t)
-    if not np.issubdtype(t.dtype, np.number):
-        raise EventsError(f"time has a non-numeric dtype {t.dtype}")
+    if not np.issubdtype(t.dtype, np.number) or np.issubdtype(t.dtype, np.complexfloating):
+        raise EventsError(f"time has a non-numeric dtype {t.dtype}" + (" (complex: a time is a real number)"
+                                                                       if t.dtype.kind == "c" else ""))
     guessed = time_unit is None
     if guessed:
         time_unit = "us" if np.issubdtype(t.dtype, np.integer) else "s"
@@ -309,8 +310,9 @@ def from_arrays(x, y, t, p, sensor_size: tuple[int, int] | None = None, *,
     if len(lengths) != 1:
         raise EventsError(f"fields have different lengths: {[len(a) for a in arrays]}")
     for name, arr in zip("xy", arrays[:2], strict=True):
-        if arr.dtype == np.bool_ or not np.issubdtype(arr.dtype, np.number):
-            raise EventsError(f"field {name!r} has a non-numeric dtype {arr.dtype}")
+        if arr.dtype == np.bool_ or not np.issubdtype(arr.dtype, np.number) or arr.dtype.kind == "c":
+            raise EventsError(f"field {name!r} has a non-numeric dtype {arr.dtype}"
+                              + (" (complex: a coordinate is a real number)" if arr.dtype.kind == "c" else ""))
     xs = arrays[0].astype(np.float32)
     ys = arrays[1].astype(np.float32)
     ts = _convert_time(arrays[2], time_unit)

@@ -371,6 +371,16 @@ def test_non_numeric_dtypes():
         E.from_arrays(x, y, np.array(["0", "1", "2"]), p)
     with pytest.raises(EventsError, match="polarity has a non-numeric dtype"):
         E.from_arrays(x, y, t, np.array(["+", "-", "+"]))
+    # complex values were cast to their real part, with numpy's warning only (complex times of integer
+    # microseconds were then read as seconds)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for args, what in (((x.astype(complex), y, t, p), "'x' has a non-numeric dtype complex128 (complex"),
+                           ((x, y.astype(complex), t, p), "'y' has a non-numeric dtype complex128"),
+                           ((x, y, t.astype(complex), p), "time has a non-numeric dtype complex128 (complex"),
+                           ((x, y, t, p.astype(complex)), "polarity has a non-numeric dtype complex128")):
+            with pytest.raises(EventsError, match=re.escape(what)):
+                E.from_arrays(*args)
 
 
 def test_npz_missing_field(tmp_path):
