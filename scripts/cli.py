@@ -762,6 +762,13 @@ def _frame_windows(data: MvsecData, path, camera: str, dt: int, step: int = 1) -
     if not windows:
         raise CliError(f"{path}: its {data.image_ts.shape[0]} grayscale frames (davis/{camera}/image_raw_ts) "
                        f"make no window of dt = {dt} frames (a window needs dt + 1 frames)")
+    n = data.num_events
+    if n and all(w[3] <= w[2] for w in windows):  # (every window would be flagged too_few_events)
+        first, last = float(data.events(0, 1).t[0]), float(data.events(n - 1, n).t[0])
+        raise CliError(f"{path}: none of its {len(windows)} frame windows (davis/{camera}/image_raw_ts, "
+                       f"{windows[0][0]:.3f} to {windows[-1][1]:.3f} s) holds an event (davis/{camera}/events: "
+                       f"{n} from {first:.3f} to {last:.3f} s): the frame times and the event times are on "
+                       "different clocks or in different units")
     return windows
 
 

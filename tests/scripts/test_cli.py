@@ -344,6 +344,14 @@ def _ns_npz(tmp_path, name="ns.npz"):
     return path
 
 
+def _frames_later(tmp_path):
+    """Frame times 1000 s after the events (another clock): no frame window holds an event."""
+    path, ts = _mvsec(tmp_path, name="late_data.hdf5")
+    with h5py.File(path, "a") as f:
+        f["davis/left/image_raw_ts"][:] = ts + 1000.0
+    return path
+
+
 def _float32_npz(tmp_path):
     x, y, t, p = _moving_events()
     path = tmp_path / "f32.npz"
@@ -365,6 +373,9 @@ def _float32_npz(tmp_path):
                       "50,701 years after 1970: they are in another unit; as ns they reach 1.6e+09 s (the year "
                       "2021): give the unit (time_unit='ns'; cmax solve --time-unit ns)"),
         (lambda p: _mvsec(p)[0], ["--time-unit", "us"], "--time-unit applies to .npz input"),
+        (_frames_later, [], "late_data.hdf5: none of its 4 frame windows (davis/left/image_raw_ts, 1500001000.000 to "
+                            "1500001000.090 s) holds an event (davis/left/events: 3000 from 1500000000.000 to "
+                            "1500000000.090 s): the frame times and the event times are on different clocks"),
         # a --set of a field that has an option of its own gets that option's checks
         (lambda p: _npz(p), ["--set", "patch_size=1000"], "--set 'patch_size=1000' is larger than the 48 x 64 sensor"),
         (lambda p: _npz(p), ["--patch-size", "8", "--set", "patch_size=1000"], "--set 'patch_size=1000' is larger"),
