@@ -30,6 +30,7 @@ __all__ = [
     "from_arrays",
     "from_mvsec",
     "from_structured",
+    "implausible_time",
     "load_npz",
     "normalised_time",
 ]
@@ -263,32 +264,54 @@ def _convert_time(t, time_unit: str | None) -> np.ndarray:
     # microsecond resolution for about 285 years of seconds.
     seconds = t.astype(np.float64) if time_unit == "s" else t.astype(np.float64) * scale[time_unit]
     if guessed:
-        _check_guessed_unit(t, seconds, time_unit)
+        _check_guessed_unit(t, time_unit)
     return seconds
 
 
-def _check_guessed_unit(t: np.ndarray, seconds: np.ndarray, unit: str) -> None:
+def _implausible(values, unit: str):
+    """None, or where times ``values`` in ``unit`` reach beyond :data:`MAX_GUESSED_TIME_S` (NaN/inf ignored):
+    (their largest magnitude in ``unit``, what that reaches, the coarsest finer unit they read plausibly in or
+    None, what they reach in it)."""
+    raw = np.abs(np.asarray(values, dtype=np.float64))
+    raw = raw[np.isfinite(raw)]
+    if not raw.size or not float(raw.max()) * TIME_UNITS[unit] > MAX_GUESSED_TIME_S:
+        return None
+    raw = float(raw.max())
+    latest = raw * TIME_UNITS[unit]
+    years = latest / _YEAR_S
+    reach = f"reach {latest:.3g} s, {f'{years:,.0f}' if years < 1e9 else f'{years:.3g}'} years after 1970"
+    finer = [u for u, f in TIME_UNITS.items() if f < TIME_UNITS[unit] and raw * f <= _PLAUSIBLE_TIME_S]
+    if not finer:
+        return raw, reach, None, ""
+    u = max(finer, key=TIME_UNITS.get)
+    there = raw * TIME_UNITS[u]
+    return raw, reach, u, f"as {u} they reach {there:.6g} s (the year {1970 + there / _YEAR_S:.0f})"
+
+
+def implausible_time(values, unit: str) -> str | None:
+    """Where times ``values`` in ``unit`` reach beyond :data:`MAX_GUESSED_TIME_S`: what they reach and in which
+    finer unit they would be plausible ("reach 1.5e+15 s, 47,532,828 years after 1970; as us they reach
+    1.5e+09 s (the year 2017)"), else None."""
+    found = _implausible(values, unit)
+    if found is None:
+        return None
+    _, reach, u, there = found
+    return reach if u is None else f"{reach}; {there}"
+
+
+def _check_guessed_unit(t: np.ndarray, unit: str) -> None:
     """An :class:`EventsError` where times read in the ``unit`` guessed for their dtype would lie beyond
     :data:`MAX_GUESSED_TIME_S` (integer nanoseconds read as microseconds: centuries past now), naming the
     finer unit they read plausibly in; the caller's ``time_unit`` is then needed."""
-    finite = np.abs(seconds[np.isfinite(seconds)])
-    if not finite.size or not float(finite.max()) > MAX_GUESSED_TIME_S:
+    found = _implausible(t, unit)
+    if found is None:
         return
-    latest = float(finite.max())
-    raw = latest / TIME_UNITS[unit]
+    raw, reach, u, there = found
     kind = "integers" if np.issubdtype(t.dtype, np.integer) else "floating-point times"
-    finer = [u for u, f in TIME_UNITS.items() if f < TIME_UNITS[unit] and raw * f <= _PLAUSIBLE_TIME_S]
-    if finer:  # the coarsest that fits
-        u = max(finer, key=TIME_UNITS.get)
-        there = raw * TIME_UNITS[u]
-        hint = (f"; as {u} they reach {there:.6g} s (the year {1970 + there / _YEAR_S:.0f}): give the unit "
-                f"(time_unit={u!r}; cmax solve --time-unit {u})")
-    else:
-        hint = "; give their unit (time_unit; cmax solve --time-unit)"
-    years = latest / _YEAR_S
-    raise EventsError(f"t: times up to {raw:.6g}, read as {unit} (the unit assumed for {kind}), reach {latest:.3g} s, "
-                      f"{f'{years:,.0f}' if years < 1e9 else f'{years:.3g}'} years after 1970: they are in another "
-                      f"unit{hint}")
+    hint = (f"; {there}: give the unit (time_unit={u!r}; cmax solve --time-unit {u})" if u is not None
+            else "; give their unit (time_unit; cmax solve --time-unit)")
+    raise EventsError(f"t: times up to {raw:.6g}, read as {unit} (the unit assumed for {kind}), {reach}: they are "
+                      f"in another unit{hint}")
 
 
 def from_arrays(x, y, t, p, sensor_size: tuple[int, int] | None = None, *,

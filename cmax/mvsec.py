@@ -34,7 +34,15 @@ import h5py
 import numpy as np
 
 from .atomic import atomic_path
-from .events import TIME_STEP_ERROR_S, TIME_STEP_WARN_S, Events, EventsError, float_time_step, from_mvsec
+from .events import (
+    TIME_STEP_ERROR_S,
+    TIME_STEP_WARN_S,
+    Events,
+    EventsError,
+    float_time_step,
+    from_mvsec,
+    implausible_time,
+)
 
 __all__ = [
     "DEFAULT_SENSOR_SIZE",
@@ -195,10 +203,13 @@ class MvsecData:
                 raise self._err("events", f"must have shape (N, 4) [x, y, t, p], got {ev.shape}")
             if ev.dtype.kind != "f":
                 raise self._err("events", f"must be floating point (float64), got {ev.dtype}")
+            if ev.shape[0] > 0:
+                ends = (ev[0, 2], ev[-1, 2])
+                self._check_seconds("events", ends)
             if ev.dtype.itemsize < 8 and ev.shape[0] > 0:
                 # a narrower float holds pixel coordinates, but not the times of a long clock (MVSEC's are
                 # seconds since 1970: float32 values 128 s apart there)
-                self._check_time_resolution("events", ev.dtype, (ev[0, 2], ev[-1, 2]), "the events",
+                self._check_time_resolution("events", ev.dtype, ends, "the events",
                                             "the windows' event timing is lost")
             self._num_events = int(ev.shape[0])
             size = None
@@ -246,6 +257,14 @@ class MvsecData:
         except OSError as exc:  # a truncated file can open and fail on the first read
             raise MvsecFormatError(f"{self.path}: cannot read (truncated or corrupt HDF5 file): "
                                    f"{exc}") from exc
+
+    def _check_seconds(self, name: str, ends) -> None:
+        """MvsecFormatError where the times ``ends`` (the first and last) of ``name`` lie beyond
+        :data:`cmax.events.MAX_GUESSED_TIME_S` read as the format's seconds (microseconds stored, say: every
+        window's timing would be a million times too long, its flow as much too slow)."""
+        note = implausible_time(ends, "s")
+        if note is not None:
+            raise self._err(name, f"times {note}: MVSEC files hold seconds")
 
     def _check_time_resolution(self, name: str, dtype, ends, what: str, lost: str) -> None:
         """MvsecFormatError where times of a float ``dtype`` narrower than float64 are over a millisecond apart at

@@ -352,6 +352,16 @@ def _frames_later(tmp_path):
     return path
 
 
+def _microsecond_events(tmp_path):
+    """An MVSEC file whose event times are microseconds (the format's are seconds)."""
+    path, _ = _mvsec(tmp_path, name="us_data.hdf5")
+    with h5py.File(path, "a") as f:
+        ev = f["davis/left/events"][:]
+        ev[:, 2] *= 1e6
+        f["davis/left/events"][:] = ev
+    return path
+
+
 def _float32_npz(tmp_path):
     x, y, t, p = _moving_events()
     path = tmp_path / "f32.npz"
@@ -373,6 +383,9 @@ def _float32_npz(tmp_path):
                       "50,701 years after 1970: they are in another unit; as ns they reach 1.6e+09 s (the year "
                       "2021): give the unit (time_unit='ns'; cmax solve --time-unit ns)"),
         (lambda p: _mvsec(p)[0], ["--time-unit", "us"], "--time-unit applies to .npz input"),
+        (_microsecond_events, ["--window-events", "1000"], "us_data.hdf5: davis/left/events: times reach 1.5e+15 s, "
+                                                           "47,532,132 years after 1970; as us they reach 1.5e+09 s "
+                                                           "(the year 2018): MVSEC files hold seconds"),
         (_frames_later, [], "late_data.hdf5: none of its 4 frame windows (davis/left/image_raw_ts, 1500001000.000 to "
                             "1500001000.090 s) holds an event (davis/left/events: 3000 from 1500000000.000 to "
                             "1500000000.090 s): the frame times and the event times are on different clocks"),
