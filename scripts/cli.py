@@ -116,8 +116,8 @@ def _add_solve(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resume", action="store_true",
                    help="continue an interrupted run / reuse finished windows")
     p.add_argument("--overwrite", action="store_true", help="replace an existing result")
-    p.add_argument("--patch-size", type=int, default=PatchFlowConfig.patch_size, metavar="PX",
-                   help=f"patch size in pixels (default {PatchFlowConfig.patch_size})")
+    p.add_argument("--patch-size", type=int, default=None, metavar="PX",
+                   help=f"--method patch: patch size in pixels (default {PatchFlowConfig.patch_size})")
     p.add_argument("--min-window-events", type=int, default=0, metavar="N",
                    help="solve a window holding fewer than N events on the N events centred on it "
                         "(the flow in px/s is then estimated over that longer time); default 0: off")
@@ -302,7 +302,8 @@ def _solver_config(args):
     (applied after them), a field set either way checked by its option's check (:func:`_check_warm_chain`;
     the patch size needs the sensor: :func:`_check_patch_size`)."""
     if args.method == "patch":
-        return _with_settings(PatchFlowConfig(patch_size=int(args.patch_size)), args.settings)
+        config = PatchFlowConfig() if args.patch_size is None else PatchFlowConfig(patch_size=int(args.patch_size))
+        return _with_settings(config, args.settings)
     from cmax.egomotion import EgomotionConfig
 
     config = EgomotionConfig() if args.rigid_init is None else EgomotionConfig(rigid_init=args.rigid_init)
@@ -605,7 +606,10 @@ def _check_solve_args(args) -> None:
         raise CliError(f"--window-events must be >= 1, got {args.window_events}")
     if args.jobs < 1:
         raise CliError(f"--jobs must be >= 1, got {args.jobs}")
-    if args.patch_size < 1:
+    if args.patch_size is not None and args.method != "patch":  # (it was ignored there)
+        raise CliError("--patch-size applies to --method patch (the egomotion methods' depth grids are "
+                       "EgomotionConfig.depth_patch_sizes: --set depth_patch_sizes=...)")
+    if args.patch_size is not None and args.patch_size < 1:
         raise CliError(f"--patch-size must be >= 1, got {args.patch_size}")
     if args.min_window_events < 0:
         raise CliError(f"--min-window-events must be >= 0, got {args.min_window_events}")

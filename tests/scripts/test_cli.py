@@ -392,6 +392,8 @@ def _float32_npz(tmp_path):
         # a --set of a field that has an option of its own gets that option's checks
         (lambda p: _npz(p), ["--set", "patch_size=1000"], "--set 'patch_size=1000' is larger than the 48 x 64 sensor"),
         (lambda p: _npz(p), ["--patch-size", "8", "--set", "patch_size=1000"], "--set 'patch_size=1000' is larger"),
+        (lambda p: _npz(p), ["--method", "egomotion", "--patch-size", "8"], "--patch-size applies to --method patch "
+                                                                          "(the egomotion methods' depth grids are"),
         (lambda p: _npz(p), ["--method", "rotation", "--set", "warm_chain=4"],
          "--set 'warm_chain=4' applies to --method egomotion|stereo-egomotion"),
         (lambda p: _npz(p), ["--method", "egomotion", "--set", "warm_chain=1"],
