@@ -70,6 +70,7 @@ import csv
 import dataclasses
 import errno
 import hashlib
+import io
 import json
 import math
 import operator
@@ -79,6 +80,7 @@ import random
 import signal
 import threading
 import time
+import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -392,15 +394,10 @@ def _checkpoint_globals() -> list:
             np.ndarray, np.dtype, type(np.dtype(np.uint32)), torch.torch_version.TorchVersion]
 
 
-def _check_checkpoint_signature(path: Path) -> None:
-    """Refuse a file that cannot be a torch checkpoint by its first bytes (torch.save writes a zip archive;
-    its legacy format, a pickle), naming what it is where that is known: the unpickler's own error for
-    such a file names nothing (an HDF5 file read as one gave ``KeyError: 544502645``)."""
-    try:
-        with open(path, "rb") as fh:
-            head = fh.read(8)
-    except OSError as exc:
-        raise CheckpointError(f"{path}: cannot read ({exc})") from exc
+def _check_checkpoint_signature(path: Path, head: bytes) -> None:
+    """Refuse a file that cannot be a torch checkpoint by its first bytes ``head`` (torch.save writes a zip
+    archive; its legacy format, a pickle), naming what it is where that is known: the unpickler's own error
+    for such a file names nothing (an HDF5 file read as one gave ``KeyError: 544502645``)."""
     if head[:2] == b"PK" or head[:1] == b"\x80":
         return
     if not head:
@@ -410,8 +407,46 @@ def _check_checkpoint_signature(path: Path) -> None:
     elif head.startswith(b"\x93NUMPY"):
         what = "a numpy .npy file"
     else:
-        what = f"a file starting with {head!r}"
+        what = f"a file starting with {head[:8]!r}"
     raise CheckpointError(f"{path}: not a torch checkpoint (torch.save's zip archive); it is {what}")
+
+
+def _damaged_advice(path: Path) -> str:
+    """What to do about a damaged checkpoint: for a run folder's own, that the trainer keeps no other."""
+    if path.name == CHECKPOINT_NAME and any((path.parent / n).is_file() for n in ("config.json", METRICS_NAME)):
+        return (f"; the run folder {path.parent} keeps no earlier checkpoint (each one replaces the last): restore "
+                f"{CHECKPOINT_NAME} from a copy of it, or train again in a new run folder")
+    return "; use an intact copy of it"
+
+
+def _check_checkpoint_archive(path: Path, data: bytes) -> None:
+    """Refuse a zip checkpoint that is cut short or whose bytes were changed since torch.save wrote them
+    (each archive member's CRC-32, which torch.save records and torch.load does not check: a flipped byte in
+    a weight loaded silently; a cut file gave miniz's "failed finding central directory")."""
+    if data[:2] != b"PK":
+        return
+    try:
+        archive = zipfile.ZipFile(io.BytesIO(data))
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as exc:
+        if b"PK\x05\x06" not in data[-(22 + 65535):]:  # the end record, at the very end of a whole archive
+            raise CheckpointError(f"{path}: the checkpoint is truncated: its zip archive has no end record (the "
+                                  f"file's {len(data):,} bytes end before the archive does: cut short, or its end "
+                                  f"lost){_damaged_advice(path)}") from exc
+        raise CheckpointError(f"{path}: the checkpoint is damaged: its zip archive's directory cannot be read "
+                              f"({' '.join(str(exc).split())}){_damaged_advice(path)}") from exc
+    with archive:
+        for info in archive.infolist():
+            if info.CRC == 0 and info.file_size > 0:  # (written without checksums: nothing to compare)
+                continue
+            try:
+                with archive.open(info) as member:  # (its CRC-32 compared at the end; a block at a time)
+                    while member.read(1 << 24):
+                        pass
+            except (zipfile.BadZipFile, OSError, ValueError, EOFError, NotImplementedError,
+                    UnicodeDecodeError) as exc:
+                raise CheckpointError(f"{path}: the checkpoint is damaged: its member {info.filename!r} does not "
+                                      f"read back as written ({' '.join(str(exc).split())})"
+                                      f"{_damaged_advice(path)}") from exc
 
 
 def load_checkpoint(path: str | os.PathLike, expected_format: str = CHECKPOINT_FORMAT) -> dict:
@@ -423,12 +458,17 @@ def load_checkpoint(path: str | os.PathLike, expected_format: str = CHECKPOINT_F
         hint = (f" (a folder: its run's checkpoint is {path / CHECKPOINT_NAME})"
                 if path.is_dir() and (path / CHECKPOINT_NAME).is_file() else "")
         raise CheckpointError(f"{path}: no such checkpoint{hint}")
-    _check_checkpoint_signature(path)
+    try:  # the bytes read once: what is checked is what is loaded, whatever replaces the file meanwhile
+        data = path.read_bytes()
+    except OSError as exc:
+        raise CheckpointError(f"{path}: cannot read ({exc})") from exc
+    _check_checkpoint_signature(path, data[:8])
+    _check_checkpoint_archive(path, data)
     try:
         # weights_only: a checkpoint from elsewhere cannot run code as it loads (a plain pickle can); the few
         # classes a training checkpoint holds beside tensors (numpy's RNG state, torch's version string) allowed
         with torch.serialization.safe_globals(_checkpoint_globals()):
-            ckpt = torch.load(path, map_location="cpu", weights_only=True)
+            ckpt = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
     except Exception as exc:  # noqa: BLE001 - any unpickling failure means: not a usable checkpoint
         first = " ".join(str(exc).split())
         if isinstance(exc, pickle.UnpicklingError) and "Unsupported global" in first:

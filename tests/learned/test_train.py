@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import os
+import re
 import shutil
 import signal
 
@@ -267,15 +268,53 @@ def test_resume_without_checkpoint_and_bad_files(sim_file, tmp_path):
     with pytest.raises(CheckpointError, match="junk.pt: not a torch checkpoint .*starting with b'not a ch"):
         load_checkpoint(junk)
     torch.save({"weights": 1}, tmp_path / "other.pt")
-    cut = tmp_path / "cut.pt"  # a zip archive, cut short: torch's own error, named
+    cut = tmp_path / "cut.pt"  # a zip archive, cut short: said so (was miniz's "failed finding central directory")
     cut.write_bytes((tmp_path / "other.pt").read_bytes()[:200])
-    with pytest.raises(CheckpointError, match="cut.pt: cannot read as a torch checkpoint"):
+    with pytest.raises(CheckpointError, match="cut.pt: the checkpoint is truncated: its zip archive has no end record "
+                                              r"\(the file's 200 bytes .*\); use an intact copy of it"):
         load_checkpoint(cut)
     with pytest.raises(CheckpointError, match="not a cmax flow-network checkpoint"):
         load_checkpoint(tmp_path / "other.pt")
     with pytest.raises(ValueError, match="fewer than one batch"):
         train(dataclasses.replace(CFG, num_events=3000, batch_size=4), sim_file, tmp_path / "r", progress=False)
 
+
+def test_a_truncated_or_damaged_checkpoint_is_named_with_what_to_do(straight, sim_file, tmp_path):
+    """A run's checkpoint cut short gave torch's "PytorchStreamReader failed reading zip archive: failed finding
+    central directory"; one with a changed byte in a weight loaded silently (torch.load checks no CRC-32)."""
+    import io
+    import zipfile
+
+    _, run = straight
+    data = (run / "checkpoint.pt").read_bytes()
+    copy = tmp_path / "run"
+    shutil.copytree(run, copy)
+    (copy / "checkpoint.pt").write_bytes(data[:len(data) // 2])
+    folder = (rf"the run folder {re.escape(str(copy))} keeps no earlier checkpoint \(each one replaces the last\): "
+              "restore checkpoint.pt from a copy of it, or train again in a new run folder")
+    with pytest.raises(CheckpointError, match=rf"{re.escape(str(copy / 'checkpoint.pt'))}: the checkpoint is "
+                                              rf"truncated: .*{folder}"):
+        train(dataclasses.replace(CFG, steps=7), sim_file, copy, resume=True, progress=False)
+    # a byte changed inside a weight tensor: the member's CRC-32 no longer matches
+    with zipfile.ZipFile(io.BytesIO(data)) as z:
+        info = max(z.infolist(), key=lambda i: i.file_size)  # (stored, not compressed: its bytes are in the file)
+        start = data.index(z.read(info))
+    flipped = bytearray(data)
+    flipped[start + info.file_size // 2] ^= 0x01
+    (copy / "checkpoint.pt").write_bytes(bytes(flipped))
+    with pytest.raises(CheckpointError, match=rf"checkpoint.pt: the checkpoint is damaged: its member "
+                                              rf"'{info.filename}' does not read back as written "
+                                              rf"\(Bad CRC-32.*{folder}"):
+        load_checkpoint(copy / "checkpoint.pt")
+    # the intact file loads as before (and one written without checksums is not refused for lacking them)
+    assert load_checkpoint(run / "checkpoint.pt")["step"] == 6
+    before = torch.serialization.get_crc32_options()
+    torch.serialization.set_crc32_options(False)
+    try:
+        torch.save(torch.load(run / "checkpoint.pt", weights_only=False), tmp_path / "no_crc.pt")
+    finally:
+        torch.serialization.set_crc32_options(before)
+    assert load_checkpoint(tmp_path / "no_crc.pt")["step"] == 6
 
 
 def test_a_checkpoint_without_the_config_prediction_reads_is_named(straight, sim_file, tmp_path):
