@@ -37,7 +37,7 @@ from cmax.driver import DriverError, run_records
 from cmax.mvsec import MvsecData
 from cmax.result_file import WindowRecord
 
-from .train import file_sha256, load_checkpoint, model_from_checkpoint
+from .train import model_from_checkpoint, read_checkpoint
 from .volume import event_volume
 
 __all__ = ["predict"]
@@ -134,7 +134,7 @@ def predict(checkpoint: str | os.PathLike, data_file: str | os.PathLike, dt: int
         file that is not MVSEC-format.
     """
     dt, out, data_file = check_predict_args(region, dt, out, data_file)
-    ckpt = load_checkpoint(checkpoint)
+    ckpt, ckpt_sha256 = read_checkpoint(checkpoint)  # (the hash of the bytes loaded: a live run may replace the file)
     model = model_from_checkpoint(ckpt, checkpoint).to(device).eval()
     cfg = ckpt["config"]
     bins = int(ckpt["arch"]["num_bins"])
@@ -156,7 +156,7 @@ def predict(checkpoint: str | os.PathLike, data_file: str | os.PathLike, dt: int
         attrs = {"method": "learned_flow", "source_file": str(data_file.resolve()), "camera": camera,
                  "input_format": "mvsec", "windowing": "frames", "dt_frames": dt, "frame_step": int(frame_step),
                  "checkpoint": str(Path(checkpoint).resolve()), "checkpoint_step": int(ckpt["step"]),
-                 "checkpoint_sha256": file_sha256(checkpoint),
+                 "checkpoint_sha256": ckpt_sha256,
                  "network": dict(ckpt["arch"]), "input_num_events": count, "region": region,
                  "flow_region": [x0, y0, cw, ch], "flow_outside_region": "zero" if region == "crop" else "none",
                  "network_input_size": [in_h, in_w],

@@ -47,13 +47,12 @@ from cmax.se3 import pose_to_twist
 from .egodepth_geometry import flow_from_disparity_pose, pose_to_relative_motion
 from .predict import (
     check_predict_args,
-    file_sha256,
     input_count,
     network_record,
     window_input,
     write_network_result,
 )
-from .train_egodepth import egodepth_model_from_checkpoint, load_egodepth_checkpoint, load_stereo_cameras
+from .train_egodepth import egodepth_model_from_checkpoint, load_stereo_cameras, read_egodepth_checkpoint
 from .volume import event_volume
 
 __all__ = ["predict_egodepth"]
@@ -142,7 +141,7 @@ def predict_egodepth(checkpoint: str | os.PathLike, data_file: str | os.PathLike
     (:class:`cmax.rectified.RawGrid`: the flow through the maps' Jacobian, the disparity resampled).
     """
     dt, out, data_file = check_predict_args(region, dt, out, data_file)
-    ckpt = load_egodepth_checkpoint(checkpoint)
+    ckpt, ckpt_sha256 = read_egodepth_checkpoint(checkpoint)  # (the hash of the bytes loaded, as learned.predict)
     model = egodepth_model_from_checkpoint(ckpt, checkpoint).to(device).eval()
     cfg = ckpt["config"]
     bins = int(ckpt["arch"]["num_bins"])
@@ -170,7 +169,7 @@ def predict_egodepth(checkpoint: str | os.PathLike, data_file: str | os.PathLike
         attrs = {"method": "learned_egodepth", "source_file": str(data_file.resolve()), "camera": "left",
                  "input_format": "mvsec", "windowing": "frames", "dt_frames": dt, "frame_step": int(frame_step),
                  "checkpoint": str(Path(checkpoint).resolve()), "checkpoint_step": int(ckpt["step"]),
-                 "checkpoint_sha256": file_sha256(checkpoint), "network": dict(ckpt["arch"]),
+                 "checkpoint_sha256": ckpt_sha256, "network": dict(ckpt["arch"]),
                  "input_num_events": count, "region": region,
                  "pose_region": [x0, y0, cw, ch] if region == "crop" else [0, 0, big_w, big_h],
                  "network_input_size": [pad_h, pad_w], "calibration": calib_source, "baseline_m": baseline,

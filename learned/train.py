@@ -119,6 +119,7 @@ __all__ = [
     "init_distributed_from_env",
     "load_checkpoint",
     "model_from_checkpoint",
+    "read_checkpoint",
     "run_training",
     "train",
 ]
@@ -453,6 +454,12 @@ def load_checkpoint(path: str | os.PathLike, expected_format: str = CHECKPOINT_F
     """Read a checkpoint written by :func:`train` (or, with its ``expected_format``, by
     :func:`learned.train_egodepth.train_egodepth`) on CPU. Raises :class:`CheckpointError` for a file
     that is missing, unreadable or not such a checkpoint (a checkpoint of the other network says so)."""
+    return read_checkpoint(path, expected_format)[0]
+
+
+def read_checkpoint(path: str | os.PathLike, expected_format: str = CHECKPOINT_FORMAT) -> tuple[dict, str]:
+    """``(checkpoint, sha256)``: :func:`load_checkpoint`'s checkpoint and the hex SHA-256 of the very bytes it
+    was loaded from (the file is read once: a training run that replaces it meanwhile changes neither)."""
     path = Path(path)
     if not path.is_file():
         hint = (f" (a folder: its run's checkpoint is {path / CHECKPOINT_NAME})"
@@ -494,7 +501,7 @@ def load_checkpoint(path: str | os.PathLike, expected_format: str = CHECKPOINT_F
     for key in ("num_events", "crop"):
         if key not in ckpt["config"]:
             raise CheckpointError(f"{path}: checkpoint's config has no {key!r}")
-    return ckpt
+    return ckpt, hashlib.sha256(data).hexdigest()
 
 
 def model_from_checkpoint(ckpt: dict, path: str | os.PathLike = "checkpoint", builder=None) -> FlowNet:

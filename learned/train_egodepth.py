@@ -104,8 +104,8 @@ from .train import (
     TrainConfig,
     check_device,
     check_resume,
-    load_checkpoint,
     model_from_checkpoint,
+    read_checkpoint,
     run_training,
     teacher_weight_at,
 )
@@ -117,6 +117,7 @@ __all__ = [
     "egodepth_model_from_checkpoint",
     "load_egodepth_checkpoint",
     "load_stereo_cameras",
+    "read_egodepth_checkpoint",
     "train_egodepth",
 ]
 
@@ -247,10 +248,16 @@ def build_egodepth_model(arch: dict, seed: int = 0) -> EgoDepthNet:
 def load_egodepth_checkpoint(path: str | os.PathLike) -> dict:
     """Read an egodepth checkpoint (on CPU); :class:`learned.train.CheckpointError` for anything else
     (a flow-network checkpoint is named as such)."""
-    ckpt = load_checkpoint(path, CHECKPOINT_FORMAT)
+    return read_egodepth_checkpoint(path)[0]
+
+
+def read_egodepth_checkpoint(path: str | os.PathLike) -> tuple[dict, str]:
+    """``(checkpoint, sha256)`` of an egodepth checkpoint, the hash of the bytes it was loaded from
+    (:func:`learned.train.read_checkpoint`)."""
+    ckpt, sha256 = read_checkpoint(path, CHECKPOINT_FORMAT)
     if "cameras" not in ckpt:
         raise CheckpointError(f"{path}: checkpoint has no 'cameras'")
-    return ckpt
+    return ckpt, sha256
 
 
 def egodepth_model_from_checkpoint(ckpt: dict, path: str | os.PathLike = "checkpoint") -> EgoDepthNet:

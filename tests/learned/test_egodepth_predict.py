@@ -199,3 +199,26 @@ def test_rectified_prediction_returns_raw_grid_outputs(trained, tmp_path):
     with pytest.raises(ValueError, match=r"rectifying the events \(--rectify was given\) needs the calibration "
                                          "folder's maps"):
         predict_egodepth(ckpt, data, 1, tmp_path / "x.h5", progress=False, rectify=True, calib=nomaps)
+
+
+def test_the_recorded_hash_is_of_the_bytes_the_weights_came_from(trained, tmp_path, monkeypatch):
+    """As learned.predict: the checkpoint replaced after it was loaded does not change the recorded hash."""
+    import hashlib
+    import shutil
+
+    import learned.predict_egodepth as lpe
+
+    seq, ckpt_path = trained
+    ckpt = tmp_path / "checkpoint.pt"
+    shutil.copy(ckpt_path, ckpt)
+    used = hashlib.sha256(ckpt.read_bytes()).hexdigest()
+    real = lpe.egodepth_model_from_checkpoint
+
+    def then_another_file(state, path):
+        model = real(state, path)
+        ckpt.write_bytes(b"replaced by a live run")  # (whatever replaces it; the weights are loaded already)
+        return model
+
+    monkeypatch.setattr(lpe, "egodepth_model_from_checkpoint", then_another_file)
+    out = predict_egodepth(ckpt, seq["data"], 4, tmp_path / "p.h5", frame_step=4, progress=False)
+    assert read_result(out, load_flow=False).attrs["checkpoint_sha256"] == used

@@ -159,6 +159,34 @@ def test_a_resume_with_another_checkpoint_at_the_same_path_is_refused(setup, tmp
         predict(ckpt, paths["data"], 4, out, progress=False, resume=True)
 
 
+def test_the_recorded_hash_is_of_the_bytes_the_weights_came_from(setup, tmp_path, monkeypatch):
+    """The hash was taken from the file after it was loaded: a training run that replaced the checkpoint in
+    between (atomically, as it writes them) left a hash that described other weights than those used."""
+    import hashlib
+    import shutil
+
+    import learned.predict as lp
+
+    paths, ckpt_path = setup
+    ckpt = tmp_path / "checkpoint.pt"
+    shutil.copy(ckpt_path, ckpt)
+    used = hashlib.sha256(ckpt.read_bytes()).hexdigest()
+    real = lp.model_from_checkpoint
+
+    def then_a_new_checkpoint(state, path, *args, **kwargs):
+        model = real(state, path, *args, **kwargs)
+        newer = {**state, "step": state["step"] + 1,
+                 "model": {k: v + 1.0 if v.is_floating_point() else v for k, v in state["model"].items()}}
+        torch.save(newer, tmp_path / "newer.pt")
+        (tmp_path / "newer.pt").replace(ckpt)  # as the trainer's atomic write
+        return model
+
+    monkeypatch.setattr(lp, "model_from_checkpoint", then_a_new_checkpoint)
+    attrs = read_result(predict(ckpt, paths["data"], 4, tmp_path / "p.h5", progress=False), load_flow=False).attrs
+    assert hashlib.sha256(ckpt.read_bytes()).hexdigest() != used  # the file did change under the prediction
+    assert attrs["checkpoint_sha256"] == used and attrs["checkpoint_step"] == 1
+
+
 def test_kept_checkpoint_beats_zero_flow_on_a_held_out_sequence(tmp_path):
     """The committed flow network (learned/checkpoints/flownet_quarter_sim.pt) learned motion: on a short
     simulated sequence it never saw (half scale, seed 11, dt = 4, the whole sensor) its AEE is well below
