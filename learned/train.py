@@ -22,7 +22,9 @@ Run folder (``run_dir``):
 * ``tensorboard/``: the same per-step scalars for TensorBoard, when the ``tensorboard`` package is
   installed (:func:`tensorboard_writer`);
 * with validation configured (``val_data``, ``val_gt``): ``validation.csv`` (step, AEE, outlier %,
-  windows) after every checkpoint, and ``val/`` (the last prediction and its evaluation).
+  windows) after every checkpoint, and ``val/`` (the last prediction and its evaluation);
+* ``.train.lock`` while a trainer runs (:func:`run_lock`): a second one on the folder (a resume, or a fresh
+  run) is refused with :class:`RunInUseError` instead of interleaving its checkpoints with the first's.
 
 Exact resume: the data order of epoch ``e`` is ``numpy.random.default_rng([seed, e]).permutation``
 (the dataset's own draws depend only on seed, epoch and index), so a checkpoint's (epoch, batch
@@ -78,10 +80,12 @@ import os
 import pickle
 import random
 import signal
+import socket
 import threading
 import time
 import zipfile
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -92,6 +96,11 @@ from tqdm import tqdm
 
 from cmax import interrupts
 from cmax.atomic import atomic_path, free_bytes, write_text_atomic
+
+try:
+    import fcntl
+except ImportError:  # (no flock: Windows; a run folder is not locked there)
+    fcntl = None
 
 try:
     import tomllib
@@ -112,6 +121,7 @@ __all__ = [
     "TrainConfig",
     "TrainingError",
     "KNOWN_FORMATS",
+    "RunInUseError",
     "build_model",
     "check_resume",
     "distributed_rank_world",
@@ -120,6 +130,7 @@ __all__ = [
     "load_checkpoint",
     "model_from_checkpoint",
     "read_checkpoint",
+    "run_lock",
     "run_training",
     "train",
 ]
@@ -127,6 +138,7 @@ __all__ = [
 CHECKPOINT_FORMAT = "cmax-flownet-checkpoint-v1"
 CHECKPOINT_NAME = "checkpoint.pt"
 METRICS_NAME = "metrics.csv"
+LOCK_NAME = ".train.lock"
 
 # Config fields that may change between a run and its resumption: they do not change what is trained
 # (num_workers not even a digit; threads and device change the order of torch's floating-point sums,
@@ -162,6 +174,10 @@ class TrainingError(RuntimeError):
 
 class CheckpointError(ValueError):
     """A checkpoint that is missing, unreadable, or of another architecture / config."""
+
+
+class RunInUseError(RuntimeError):
+    """Another process is training in the run folder (:func:`run_lock`); the message names the folder."""
 
 
 @dataclass
@@ -711,6 +727,75 @@ def remove_stale_temporaries(run_dir: Path) -> None:
             stale.unlink(missing_ok=True)
 
 
+def _lock_holder(fd: int) -> str:
+    """Who holds a run folder's lock, as its lock file says (``pid host``, written by :func:`run_lock`)."""
+    try:
+        words = os.pread(fd, 200, 0).decode("ascii", "replace").split()
+    except OSError:
+        words = []
+    if len(words) >= 2 and words[0].isdigit():
+        return f"process {words[0]} on {words[1]}"
+    return "another process"
+
+
+@contextmanager
+def run_lock(run_dir: str | os.PathLike) -> Iterator[Path | None]:
+    """Hold the run folder's lock (``RUN_DIR/.train.lock``, ``fcntl.flock``, created with the folder) while the
+    block runs: a second trainer (a fresh run or a resume) on the same folder would interleave its
+    checkpoints and logs with the first's, and is refused with :class:`RunInUseError` naming the folder.
+
+    The lock is the open file's (the system drops it with the process, a SIGKILL included: a killed run's
+    lock file is no lock). The file is removed as the lock is given up, and the folder too where it was made
+    here and holds nothing else (a run refused before its first write). Yields the lock file's path (None
+    where ``fcntl`` is missing: no lock)."""
+    run_dir = Path(run_dir)
+    if fcntl is None:
+        yield None
+        return
+    path = run_dir / LOCK_NAME
+    created = False
+    while True:
+        if not run_dir.is_dir():
+            run_dir.mkdir(parents=True, exist_ok=True)
+            created = True
+        try:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+        except FileNotFoundError:  # (the folder removed meanwhile by a run that just gave it up)
+            continue
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = _lock_holder(fd)
+            os.close(fd)
+            raise RunInUseError(f"{run_dir}: another training run is using this run folder ({holder} holds "
+                                f"{path}); wait for it to finish or stop it, or choose another run folder") from None
+        except BaseException:
+            os.close(fd)
+            raise
+        try:  # the file locked is the one at the path still (not one a finishing run removed as it unlocked)
+            here = os.stat(path)
+            mine = os.fstat(fd)
+            if (here.st_dev, here.st_ino) == (mine.st_dev, mine.st_ino):
+                break
+        except FileNotFoundError:
+            pass
+        os.close(fd)
+    try:
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()} {socket.gethostname()}\n".encode("ascii", "replace"), 0)
+        yield path
+    finally:
+        try:
+            path.unlink(missing_ok=True)  # (while still held: a run that opens it now retries on a new file)
+        finally:
+            os.close(fd)  # the lock goes with the file's last descriptor here
+        if created:
+            try:
+                run_dir.rmdir()  # only where empty
+            except OSError:
+                pass
+
+
 def train(config: TrainConfig, data_files: str | os.PathLike | Sequence[str | os.PathLike],
           run_dir: str | os.PathLike, resume: bool = False, progress: bool = True) -> dict:
     """Train (or with ``resume=True`` continue training) a flow network; see the module docstring.
@@ -729,6 +814,7 @@ def train(config: TrainConfig, data_files: str | os.PathLike | Sequence[str | os
 
     Raises:
         FileExistsError: ``run_dir`` already holds a checkpoint and ``resume`` is False.
+        RunInUseError: another process is training in ``run_dir`` (:func:`run_lock`).
         CheckpointError: ``resume`` without a checkpoint, or one of another architecture / config.
         TrainingError: a non-finite loss or gradient (the last good checkpoint is kept).
         ValueError / FileNotFoundError: bad config or data (from the dataset).
@@ -753,6 +839,12 @@ def train(config: TrainConfig, data_files: str | os.PathLike | Sequence[str | os
     if rank > 0:  # the other processes keep their own (identical) checkpoints and logs out of the way
         run_dir = run_dir / f"rank{rank}"
     check_device(config.device)
+    with run_lock(run_dir):  # one trainer per run folder, from the resume check to the last checkpoint
+        return _train(config, data_files, run_dir, resume, progress, arch, rank, world)
+
+
+def _train(config: TrainConfig, data_files, run_dir: Path, resume: bool, progress: bool, arch: dict, rank: int,
+           world: int) -> dict:
     ckpt = check_resume(run_dir, resume, arch, config, CHECKPOINT_FORMAT, data_files)  # before touching the data
     device = torch.device(config.device)
     dataset = EventWindowDataset(data_files, num_events=config.num_events, crop=config.crop,

@@ -106,6 +106,7 @@ from .train import (
     check_resume,
     model_from_checkpoint,
     read_checkpoint,
+    run_lock,
     run_training,
     teacher_weight_at,
 )
@@ -335,8 +336,8 @@ def train_egodepth(config: EgoDepthConfig, data_files: str | os.PathLike | Seque
     Raises:
         ValueError: no ``config.calib``; a calibration without baseline (naming the file and key);
             unsynchronised or missing right-camera data (naming the file and key).
-        FileExistsError / CheckpointError / TrainingError: as :func:`learned.train.train` (a flow-network
-            checkpoint in ``run_dir`` is refused by name).
+        FileExistsError / CheckpointError / TrainingError / RunInUseError: as :func:`learned.train.train` (a
+            flow-network checkpoint in ``run_dir`` is refused by name).
     """
     if not isinstance(config, EgoDepthConfig):
         raise TypeError(f"config must be an EgoDepthConfig, got {type(config).__name__}")
@@ -352,7 +353,14 @@ def train_egodepth(config: EgoDepthConfig, data_files: str | os.PathLike | Seque
     run_dir = Path(run_dir)
     arch = config.architecture()
     check_device(config.device)
+    with run_lock(run_dir):  # one trainer per run folder, from the resume check to the last checkpoint
+        return _train_egodepth(config, data_files, run_dir, resume, progress, arch)
+
+
+def _train_egodepth(config: EgoDepthConfig, data_files, run_dir: Path, resume: bool, progress: bool,
+                    arch: dict) -> dict:
     ckpt = check_resume(run_dir, resume, arch, config, CHECKPOINT_FORMAT, data_files)
+    teachers = config.teacher_weight > 0 or config.pose_teacher_weight > 0
     left_cam, right_cam, camchain = load_stereo_cameras(config.calib)
     rectify = _rectifiers(camchain) if config.rectify else None
     if not config.rectify:

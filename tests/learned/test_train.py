@@ -181,6 +181,58 @@ def test_ctrl_c_finishes_the_step_checkpoints_it_and_resumes_exactly(straight, s
     assert _rows(tmp_path / "metrics.csv") == _rows(run / "metrics.csv")
 
 
+_HOLD_LOCK = """
+import fcntl, os, sys, time
+fd = os.open(sys.argv[1], os.O_RDWR | os.O_CREAT)
+fcntl.flock(fd, fcntl.LOCK_EX)
+os.write(fd, f"{os.getpid()} elsewhere\\n".encode())
+print("held", flush=True)
+time.sleep(120)
+"""
+
+
+def test_a_run_folder_in_use_is_refused_and_a_killed_runs_lock_holds_nothing(straight, sim_file, tmp_path, capsys):
+    """Two trainers on one run folder (two resumes, or a fresh run and a resume) were not kept apart: they
+    would have interleaved their checkpoints and logs."""
+    import socket
+    import subprocess
+    import sys
+
+    from scripts.cli import main
+
+    _, run = straight
+    copy = tmp_path / "run"
+    shutil.copytree(run, copy)
+    more = dataclasses.replace(CFG, steps=7)
+    in_use = rf"{re.escape(str(copy))}: another training run is using this run folder \(process "
+    with train_mod.run_lock(copy) as lock:  # (a lock of this process's own is another open file's: refused too)
+        assert lock == copy / ".train.lock" and lock.read_text().split()[0] == str(os.getpid())
+        me = rf"{os.getpid()} on {re.escape(socket.gethostname())}"
+        with pytest.raises(train_mod.RunInUseError, match=rf"{in_use}{me} holds .*\.train\.lock\); wait for it to "
+                                                          "finish"):
+            train(more, sim_file, copy, resume=True, progress=False)
+        with pytest.raises(train_mod.RunInUseError, match=in_use):  # a fresh run there, before its own refusal
+            train(CFG, sim_file, copy, progress=False)
+        args = ["train", "--data", str(sim_file), "--out", str(copy), "--resume", "--steps", "7", "--no-progress"]
+        assert main(args) == 2 and "another training run is using this run folder" in capsys.readouterr().err
+    assert not lock.exists()  # given up with the lock
+    assert load_checkpoint(copy / "checkpoint.pt")["step"] == 6
+    assert _rows(copy / "metrics.csv") == _rows(run / "metrics.csv")
+    # another process's lock; killed (SIGKILL: nothing of it runs), its lock file stays but locks nothing
+    holder = subprocess.Popen([sys.executable, "-c", _HOLD_LOCK, str(lock)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(train_mod.RunInUseError, match=rf"{in_use}{holder.pid} on elsewhere holds"):
+            train(more, sim_file, copy, resume=True, progress=False)
+    finally:
+        holder.kill()
+        holder.wait()
+        holder.stdout.close()
+    assert lock.exists()
+    assert train(more, sim_file, copy, resume=True, progress=False)["steps"] == 7
+    assert sorted(p.name for p in copy.iterdir()) == ["checkpoint.pt", "config.json", "metrics.csv"]
+
+
 def test_same_seed_same_checkpoint_bytes(straight, sim_file, tmp_path):
     """Two runs with one seed write byte-identical checkpoints (the archive inside is not named after the
     random temporary file), so a file hash shows reproducibility."""
