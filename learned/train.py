@@ -260,8 +260,8 @@ class TrainConfig:
 
     def validate(self) -> None:
         """Raise ValueError naming the first bad field."""
-        def bad(name, why):
-            raise ValueError(f"TrainConfig.{name} = {getattr(self, name)!r}: {why}")
+        def bad(name, why):  # (named as the config the user wrote: an EgoDepthConfig's inherited fields too)
+            raise ValueError(f"{type(self).__name__}.{name} = {getattr(self, name)!r}: {why}")
 
         for name in ("num_events", "num_bins", "batch_size", "steps", "checkpoint_every", "lr_decay_epochs"):
             v = getattr(self, name)
@@ -694,14 +694,15 @@ def data_fingerprint(data_files) -> list[list]:
     return [[Path(f).name, Path(f).stat().st_size if Path(f).is_file() else None] for f in files]
 
 
-def check_device(device: str) -> None:
-    """ValueError where the config's ``device`` cannot run here (CUDA on a torch or machine without it)."""
+def check_device(device: str, config_name: str = "TrainConfig") -> None:
+    """ValueError where the config's ``device`` cannot run here (CUDA on a torch or machine without it);
+    ``config_name``: the config class the message names."""
     try:
         dev = torch.device(device)
     except (RuntimeError, TypeError) as exc:
         raise ValueError(f"device {device!r} is not a torch device ({exc})") from exc
     if dev.type not in ("cpu", "cuda", "mps"):  # (a "meta" device trained nothing and failed in torch's words)
-        raise ValueError(f"TrainConfig.device = {device!r}: must be \"cpu\", \"cuda\" (\"cuda:N\": GPU N) or \"mps\"")
+        raise ValueError(f"{config_name}.device = {device!r}: must be \"cpu\", \"cuda\" (\"cuda:N\": GPU N) or \"mps\"")
     if dev.type == "mps" and not torch.backends.mps.is_available():
         raise ValueError(f"device {device!r}: this torch ({torch.__version__}) has no MPS device here; "
                          "use device = \"cpu\"")

@@ -352,7 +352,7 @@ def train_egodepth(config: EgoDepthConfig, data_files: str | os.PathLike | Seque
                          "per data file (cmax train --teacher)")
     run_dir = Path(run_dir)
     arch = config.architecture()
-    check_device(config.device)
+    check_device(config.device, type(config).__name__)
     with run_lock(run_dir):  # one trainer per run folder, from the resume check to the last checkpoint
         return _train_egodepth(config, data_files, run_dir, resume, progress, arch)
 

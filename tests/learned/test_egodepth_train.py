@@ -145,6 +145,24 @@ def test_config_checks(seq, tmp_path):
     assert EgoDepthConfig.from_dict(c.to_dict()) == c
 
 
+def test_inherited_fields_are_named_as_the_egodepth_config(tmp_path):
+    """The fields EgoDepthConfig inherits from TrainConfig were named TrainConfig.x, in an egodepth config."""
+    path = tmp_path / "ego.toml"
+    for bad, why in (("lr = -1.0", "EgoDepthConfig.lr = -1.0: must be > 0"),
+                     ("crop = [30, 64]", r"EgoDepthConfig.crop = \(30, 64\): must be \(H, W\), positive multiples"),
+                     ('width = "huge"', "EgoDepthConfig.width = 'huge': must be one of"),
+                     ("threads = 0", "EgoDepthConfig.threads = 0: must be None"),
+                     ("crop = 5", "EgoDepthConfig.crop = 5: must be")):
+        path.write_text(f"[train]\n{bad}\n")
+        with pytest.raises(ValueError, match=f"ego.toml: {why}"):
+            EgoDepthConfig.from_toml(path)
+    with pytest.raises(ValueError, match="TrainConfig.lr = -1.0"):  # (the flow network's own, as before)
+        TrainConfig(lr=-1.0)
+    with pytest.raises(ValueError, match="EgoDepthConfig.device = 'meta': must be"):
+        train_egodepth(EgoDepthConfig(**BASE, calib="c", device="meta"), "d.hdf5", tmp_path / "r", progress=False)
+    assert not (tmp_path / "r").exists()
+
+
 def test_depth_teacher_term_is_logged_and_weighted_while_it_lasts(seq, cfg, tmp_path):
     teacher, _, _ = depth_teacher_file(seq, tmp_path, BASE["num_events"])
     c = dataclasses.replace(cfg, steps=3, teacher_files=(str(teacher),), teacher_weight=2.0, teacher_steps=2)
