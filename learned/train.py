@@ -936,6 +936,10 @@ def check_resume(run_dir: Path, resume: bool, arch: dict, config, checkpoint_for
         raise CheckpointError(f"cannot resume: {ckpt_path} is a weights-only export (no optimiser state; "
                               f"exported from {ckpt.get('exported_from', 'a training checkpoint')}); resume from "
                               f"the run's own checkpoint{init}")
+    missing = [k for k in ("scheduler", "epoch", "position", "rng") if k not in ckpt]
+    if missing:  # (a KeyError of the loop's first lines, before)
+        raise CheckpointError(f"cannot resume: {ckpt_path} has no {', '.join(map(repr, missing))} (the training "
+                              "state a resume continues from); resume from the run's own checkpoint")
     if ckpt["arch"] != arch:
         raise CheckpointError(f"{ckpt_path}: the checkpoint is of another architecture {ckpt['arch']}, the "
                               f"config gives {arch}; use the run's own config or another run folder")
@@ -999,11 +1003,16 @@ def _run_training(config, run_dir: Path, ckpt: dict | None, model: torch.nn.Modu
         optimiser, lambda epoch: config.lr_decay ** (epoch // config.lr_decay_epochs))
     step, epoch, position = 0, 0, 0
     if resume:
-        model.load_state_dict(ckpt["model"])
-        optimiser.load_state_dict(ckpt["optimizer"])
-        scheduler.load_state_dict(ckpt["scheduler"])
-        step, epoch, position = int(ckpt["step"]), int(ckpt["epoch"]), int(ckpt["position"])
-        _set_rng_states(ckpt["rng"])
+        try:  # (torch's own words, e.g. "loaded state dict has a different number of parameter groups", name no file)
+            model.load_state_dict(ckpt["model"])
+            optimiser.load_state_dict(ckpt["optimizer"])
+            scheduler.load_state_dict(ckpt["scheduler"])
+            step, epoch, position = int(ckpt["step"]), int(ckpt["epoch"]), int(ckpt["position"])
+            _set_rng_states(ckpt["rng"])
+        except (KeyError, IndexError, ValueError, TypeError, RuntimeError) as exc:
+            raise CheckpointError(f"cannot resume: the training state in {ckpt_path} does not fit this run "
+                                  f"({type(exc).__name__}: {' '.join(str(exc).split())}); resume from the run's own "
+                                  "checkpoint") from exc
     else:
         random.seed(config.seed)
         np.random.seed(config.seed)

@@ -283,6 +283,25 @@ def test_resume_refuses_other_data_and_exports_and_takes_paths_as_files(straight
         train(dataclasses.replace(CFG, steps=7), sim_file, copy, resume=True, progress=False)
 
 
+def test_a_checkpoint_without_the_state_a_resume_needs_is_named(straight, sim_file, tmp_path):
+    """A checkpoint without its RNG states, scheduler or epoch position gave a KeyError traceback on resume,
+    and an optimiser state of other parameter groups torch's words naming no file."""
+    _, run = straight
+    copy = tmp_path / "run"
+    shutil.copytree(run, copy)
+    state = torch.load(run / "checkpoint.pt", weights_only=False)
+    for key in ("rng", "scheduler", "position"):
+        torch.save({k: v for k, v in state.items() if k != key}, copy / "checkpoint.pt")
+        with pytest.raises(CheckpointError, match=rf"cannot resume: .*checkpoint.pt has no '{key}' \(the training "
+                                                  r"state a resume continues from\)"):
+            train(dataclasses.replace(CFG, steps=7), sim_file, copy, resume=True, progress=False)
+    torch.save({**state, "optimizer": {"state": {}, "param_groups": []}}, copy / "checkpoint.pt")
+    with pytest.raises(CheckpointError, match=r"cannot resume: the training state in .*checkpoint.pt does not fit "
+                                              r"this run \(ValueError: loaded state dict has a different number"):
+        train(dataclasses.replace(CFG, steps=7), sim_file, copy, resume=True, progress=False)
+    assert _rows(copy / "metrics.csv") == _rows(run / "metrics.csv")  # nothing of the run was touched
+
+
 def test_a_device_other_than_cpu_or_an_existing_gpu_is_named(sim_file, tmp_path, monkeypatch):
     """device = "meta" ran and failed in torch's words ("Tensor.item() cannot be called on meta tensors")."""
     with pytest.raises(ValueError, match="TrainConfig.device = 'meta': must be \"cpu\", \"cuda\""):
