@@ -256,6 +256,8 @@ class TrainConfig:
                 setattr(self, name, os.fspath(getattr(self, name)))
         if self.max_flow_px_per_bin is not None:
             convert("max_flow_px_per_bin", _number, "a number > 0 or omitted")
+        if isinstance(self.device, torch.device):  # (kept as text, as config.json holds it)
+            self.device = str(self.device)
         self.validate()
 
     def validate(self) -> None:
@@ -287,6 +289,8 @@ class TrainConfig:
             bad("canvas_margin_px", "must be a non-negative integer")
         if self.backend not in ("auto", "numba", "torch"):
             bad("backend", "must be 'auto', 'numba' or 'torch'")
+        if not isinstance(self.device, str):  # (torch took 5 for cuda:5, and named neither the field nor the file)
+            bad("device", "must be a torch device name: 'cpu', 'cuda', 'cuda:N' or 'mps'")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed < 2 ** 32:
             bad("seed", "must be an integer in [0, 2**32) (numpy's global seed takes no more)")
         if isinstance(self.num_workers, bool) or not isinstance(self.num_workers, int) or self.num_workers < 0:
@@ -348,6 +352,9 @@ class TrainConfig:
     def from_dict(cls, values: dict) -> TrainConfig:
         """A config from a dict of field values; unknown keys raise ValueError (listing the known ones)."""
         names = {f.name for f in dataclasses.fields(cls)} - {"extra"}
+        if not isinstance(values, dict):  # (else "'int' object is not iterable", or a list's items as field names)
+            raise ValueError(f"the settings must be a table of {cls.__name__} fields, got {type(values).__name__} "
+                             f"{values!r}")
         unknown = sorted(set(values) - names)
         if unknown:
             hint = ""
@@ -375,6 +382,9 @@ class TrainConfig:
         except UnicodeDecodeError as exc:  # (a checkpoint or data file given as the config)
             raise ValueError(f"{path}: not a TOML text file (not UTF-8: {exc.reason} at byte {exc.start})") from exc
         if "train" in values:
+            if not isinstance(values["train"], dict):
+                raise ValueError(f"{path}: train = {values['train']!r}: the settings go in a [train] table (or at "
+                                 "top level), not in a value named train")
             if set(values) != {"train"}:
                 raise ValueError(f"{path}: put every setting in the [train] table (found also "
                                  f"{sorted(set(values) - {'train'})})")

@@ -491,7 +491,16 @@ def test_config_values_of_the_wrong_type_or_range_are_named(tmp_path):
         ("seed = 4294967296", r"TrainConfig.seed = 4294967296: must be an integer in \[0, 2\*\*32\)"),
         ("val_data = 5\nval_gt = 6", "TrainConfig.val_data = 5: must be a path"),
         ('val_data = "d.hdf5"\nval_gt = 6', "TrainConfig.val_gt = 6: must be a path"),
+        # torch read 5 as cuda:5 and true as its own argument error, naming neither the field nor the file
+        ("device = 5", "cfg.toml: TrainConfig.device = 5: must be a torch device name"),
+        ("device = true", "cfg.toml: TrainConfig.device = True: must be a torch device name"),
+        # settings that are not a table: "'int' object is not iterable", or a list's items read as field names
+        ("train = 5", r"cfg.toml: train = 5: the settings go in a \[train\] table"),
+        ("train = [1]", r"cfg.toml: train = \[1\]: the settings go in a \[train\] table"),
     ])
+    with pytest.raises(ValueError, match=r"the settings must be a table of TrainConfig fields, got list \[1, 2\]"):
+        TrainConfig.from_dict([1, 2])  # (a run's config.json holding a list)
+    assert TrainConfig(device=torch.device("cpu")).device == "cpu"
     assert TrainConfig(seed=2 ** 32 - 1).seed == 2 ** 32 - 1
     # a path object is kept as text, as config.json and the checkpoint store it
     c = TrainConfig(val_data=tmp_path / "d.hdf5", val_gt=tmp_path / "g.hdf5")
