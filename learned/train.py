@@ -675,8 +675,12 @@ def _differences(old: dict, new: dict, defaults: dict | None = None, old_prints:
 def _read_metrics(path: Path, max_step: int) -> tuple[list[str] | None, list[list[str]]]:
     if not path.exists():
         return None, []
-    with path.open(newline="", encoding="utf-8") as fh:
-        rows = list(csv.reader(fh))
+    try:
+        with path.open(newline="", encoding="utf-8") as fh:
+            rows = list(csv.reader(fh))
+    except (UnicodeDecodeError, csv.Error) as exc:  # (the codec's words named no file)
+        raise ValueError(f"{path}: the run's log cannot be read as CSV text ({exc}); restore it, or move it away "
+                         "to resume without the rows logged so far") from exc
     if not rows:
         return None, []
     header, body = rows[0], rows[1:]
@@ -1027,19 +1031,19 @@ def _run_training(config, run_dir: Path, ckpt: dict | None, model: torch.nn.Modu
         random.seed(config.seed)
         np.random.seed(config.seed)
         torch.manual_seed(config.seed)
+    header, kept = _read_metrics(metrics_path, step) if resume else (None, [])  # (refused before anything is written)
+    val_path = run_dir / VALIDATION_NAME
+    val_header, val_kept = _read_metrics(val_path, step) if resume else (None, [])
     run_dir.mkdir(parents=True, exist_ok=True)
     remove_stale_temporaries(run_dir)
     write_text_atomic(run_dir / "config.json", json.dumps(config.to_dict(), indent=2, sort_keys=True) + "\n")
 
     loss_keys: list[str] | None = None
-    header, kept = _read_metrics(metrics_path, step) if resume else (None, [])
     if resume and header is not None:
         with atomic_path(metrics_path) as tmp, tmp.open("w", newline="", encoding="utf-8") as fh:
             csv.writer(fh).writerows([header, *kept])
     elif metrics_path.exists():
         metrics_path.unlink()  # a fresh run: a stale log without checkpoint is replaced
-    val_path = run_dir / VALIDATION_NAME
-    val_header, val_kept = _read_metrics(val_path, step) if resume else (None, [])
     if val_header is not None:
         with atomic_path(val_path) as tmp, tmp.open("w", newline="", encoding="utf-8") as vfh:
             csv.writer(vfh).writerows([val_header, *val_kept])

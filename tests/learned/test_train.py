@@ -302,6 +302,20 @@ def test_a_checkpoint_without_the_state_a_resume_needs_is_named(straight, sim_fi
     assert _rows(copy / "metrics.csv") == _rows(run / "metrics.csv")  # nothing of the run was touched
 
 
+def test_a_run_log_that_is_not_text_is_named_before_anything_is_written(straight, sim_file, tmp_path):
+    """The codec's "'utf-8' codec can't decode byte 0xff in position 0" named no file."""
+    _, run = straight
+    copy = tmp_path / "run"
+    shutil.copytree(run, copy)
+    for name in ("metrics.csv", "validation.csv"):
+        (copy / name).write_bytes(b"\xff\xfe step,epoch\n")
+        (copy / "config.json").write_bytes(b"{}")  # (rewritten only once the logs are read)
+        with pytest.raises(ValueError, match=rf"{name}: the run's log cannot be read as CSV text \('utf-8' codec"):
+            train(dataclasses.replace(CFG, steps=7), sim_file, copy, resume=True, progress=False)
+        assert (copy / "config.json").read_bytes() == b"{}"
+        shutil.copyfile(run / "metrics.csv", copy / "metrics.csv")
+
+
 def test_a_device_other_than_cpu_or_an_existing_gpu_is_named(sim_file, tmp_path, monkeypatch):
     """device = "meta" ran and failed in torch's words ("Tensor.item() cannot be called on meta tensors")."""
     with pytest.raises(ValueError, match="TrainConfig.device = 'meta': must be \"cpu\", \"cuda\""):
