@@ -516,8 +516,10 @@ def read_checkpoint(path: str | os.PathLike, expected_format: str = CHECKPOINT_F
         if found in KNOWN_FORMATS and found != expected_format:
             other, model = KNOWN_FORMATS[found]
             hint = f"; it is a checkpoint of the {other} (use --model {model})"
-        raise CheckpointError(f"{path}: not a cmax {what} checkpoint (format {found!r}, expected "
-                              f"{expected_format!r}){hint}")
+        error = CheckpointError(f"{path}: not a cmax {what} checkpoint (format {found!r}, expected "
+                                f"{expected_format!r}){hint}")
+        error.found_format = found  # (for a caller whose advice is not --model's)
+        raise error
     for key in ("model", "arch", "config", "step"):
         if key not in ckpt:
             raise CheckpointError(f"{path}: checkpoint has no {key!r}")

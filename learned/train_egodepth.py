@@ -100,6 +100,7 @@ from .egodepth_network import EgoDepthNet
 from .network import WIDTHS
 from .stereo_dataset import StereoEventWindowDataset, collate_stereo_windows
 from .train import (
+    KNOWN_FORMATS,
     CheckpointError,
     TrainConfig,
     check_device,
@@ -410,6 +411,12 @@ def _initialise(model: EgoDepthNet, config: EgoDepthConfig, arch: dict, fresh: b
         try:
             init = load_egodepth_checkpoint(config.init_checkpoint)
         except CheckpointError as exc:  # (a bare "PATH: no such checkpoint" did not say which setting gave it)
+            found = getattr(exc, "found_format", None)
+            if found in KNOWN_FORMATS and found != CHECKPOINT_FORMAT:  # ("use --model flow" was no advice here)
+                raise CheckpointError(f"EgoDepthConfig.init_checkpoint (cmax train --init): {config.init_checkpoint} "
+                                      f"is a checkpoint of the {KNOWN_FORMATS[found][0]}; an egomotion + depth run "
+                                      "starts from an egomotion + depth checkpoint (of cmax train --model egodepth, or "
+                                      "its --export copy)") from exc
             raise CheckpointError(f"EgoDepthConfig.init_checkpoint (cmax train --init): {exc}") from exc
         if init["arch"] != arch:
             raise CheckpointError(f"{config.init_checkpoint}: init_checkpoint is of another architecture "

@@ -218,6 +218,18 @@ def test_a_pose_teacher_file_without_motion_is_named_before_training(seq, cfg, t
     assert train_egodepth(c, seq["data"], tmp_path / "depth", progress=False)["steps"] == 1
 
 
+def test_a_flow_checkpoint_as_init_is_named_without_the_model_advice(seq, cfg, tmp_path):
+    """--init with a flow-network checkpoint said "(use --model flow)": no advice for a run that needs its own."""
+    flow_format = next(f for f, (_, model) in KNOWN_FORMATS.items() if model == "flow")
+    torch.save({"format": flow_format}, tmp_path / "flow.pt")
+    c = dataclasses.replace(cfg, steps=1, init_checkpoint=str(tmp_path / "flow.pt"))
+    with pytest.raises(CheckpointError, match=r"init_checkpoint \(cmax train --init\): .*flow.pt is a checkpoint of "
+                                              r"the flow-network; an egomotion \+ depth run starts from an egomotion "
+                                              r"\+ depth checkpoint") as e:
+        train_egodepth(c, seq["data"], tmp_path / "run", progress=False)
+    assert "--model flow" not in str(e.value) and not (tmp_path / "run").exists()
+
+
 def test_a_pose_stage_from_a_checkpoint_trains_the_pose_head_only(straight, seq, cfg, tmp_path):
     _, run = straight
     init = load_egodepth_checkpoint(run / "checkpoint.pt")["model"]
