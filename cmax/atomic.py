@@ -3,7 +3,10 @@
 A file is written to a temporary file in the target's own folder (so the final move is a rename on
 one file system) and moved into place with ``os.replace`` only once it is complete; on any error the
 temporary file is removed and the target is untouched. The moved file gets the usual permissions
-(``0o666`` less the process umask), not ``mkstemp``'s private ``0o600``.
+(``0o666`` less the process umask), not ``mkstemp``'s private ``0o600``. The temporary's data are flushed
+to the disk (``os.fsync``) before the move and the folder after it (where the OS and the file system allow),
+so that after a power loss the target holds the old content or the new, not an empty or truncated file;
+a writer whose files are checked when read back may ask for no flush (``sync=False``: the part files).
 
 A temporary file is named ``.NAME.PID-HOST.XXXXXXXX.tmp`` (``PID``: the writing process, ``HOST``: a tag of
 its machine). A process killed while writing cannot remove its own, so the first temporary file a process
@@ -25,9 +28,9 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-__all__ = ["DISK_FULL", "STALE_AFTER_S", "atomic_path", "commit_temp", "discard_temp", "free_bytes", "host_tag",
-           "make_temp", "read_only", "refuse_read_only", "remove_stale_temps", "require_free", "sweep_once",
-           "temp_prefix", "write_text_atomic"]
+__all__ = ["DISK_FULL", "NO_FSYNC", "STALE_AFTER_S", "atomic_path", "commit_temp", "discard_temp", "free_bytes",
+           "fsync_path", "host_tag", "make_temp", "read_only", "refuse_read_only", "remove_stale_temps",
+           "require_free", "sweep_once", "temp_prefix", "write_text_atomic"]
 
 
 def _read_umask() -> int:
@@ -45,6 +48,10 @@ _SWEPT: set = set()
 
 #: The errnos of a full disk or of a full quota
 DISK_FULL = frozenset({errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC)})
+
+#: The errnos of a file system that cannot flush a file or folder (``fsync``): nothing to do there
+NO_FSYNC = frozenset({errno.EINVAL, getattr(errno, "ENOTSUP", errno.EINVAL),
+                      getattr(errno, "EOPNOTSUPP", errno.EINVAL)})
 
 #: A temporary untouched for less than this is never removed, whatever its name says (a writer in another
 #: PID namespace of this host that looks dead from here)
@@ -200,10 +207,34 @@ def make_temp(path: str | os.PathLike) -> Path:
     return Path(tmp)
 
 
-def commit_temp(tmp: str | os.PathLike, path: str | os.PathLike) -> Path:
-    """Move the finished temporary file onto ``path`` (with the usual permissions)."""
+def fsync_path(path: str | os.PathLike, folder: bool = False) -> None:
+    """Flush the data of the file (or, ``folder``, of the folder's entries) ``path`` to the disk.
+
+    Nothing is done where the file system cannot (``fsync`` fails with EINVAL or ENOTSUP: :data:`NO_FSYNC`)
+    nor, for a folder, where the OS cannot open one (Windows); any other failure (EIO, a full disk) is
+    raised, naming ``path``."""
+    if folder and (os.name == "nt" or not hasattr(os, "O_DIRECTORY")):
+        return
+    fd = os.open(path, (os.O_RDONLY | os.O_DIRECTORY) if folder else os.O_RDWR)
+    try:
+        os.fsync(fd)
+    except OSError as exc:
+        if exc.errno not in NO_FSYNC:
+            raise OSError(exc.errno, f"{exc.strerror or 'fsync failed'} flushing {path} to the disk") from exc
+    finally:
+        os.close(fd)
+
+
+def commit_temp(tmp: str | os.PathLike, path: str | os.PathLike, sync: bool = True) -> Path:
+    """Move the finished temporary file onto ``path`` (with the usual permissions): its data are flushed to
+    the disk first and its folder after (:func:`fsync_path`; not with ``sync=False``). On a failure before
+    the move ``path`` is untouched."""
     os.chmod(tmp, 0o666 & ~_UMASK)
+    if sync:
+        fsync_path(tmp)
     os.replace(tmp, path)
+    if sync:
+        fsync_path(Path(path).absolute().parent, folder=True)
     return Path(path)
 
 
@@ -214,8 +245,9 @@ def discard_temp(tmp: str | os.PathLike | None) -> None:
 
 
 @contextmanager
-def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
-    """Yield a temporary path to write ``path``'s content to; it replaces ``path`` on success.
+def atomic_path(path: str | os.PathLike, sync: bool = True) -> Iterator[Path]:
+    """Yield a temporary path to write ``path``'s content to; it replaces ``path`` on success, flushed to
+    the disk (see :func:`commit_temp`; ``sync=False``: not flushed, for a file that is checked when read).
 
     Example::
 
@@ -225,7 +257,7 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     tmp = make_temp(path)
     try:
         yield tmp
-        commit_temp(tmp, path)
+        commit_temp(tmp, path, sync)
     except OSError as exc:
         discard_temp(tmp)
         # numpy's writes to an open file name none, others the temporary just removed: the target is named

@@ -300,7 +300,11 @@ class ResultWriter:
             if any(f"errno = {e}" in text for e in DISK_FULL) or "No space left" in text or "quota" in text.lower():
                 raise OSError(errno.ENOSPC, f"No space left on device (or quota) writing {self.path}") from exc
             raise
-        commit_temp(self._tmp, self.path)
+        try:
+            commit_temp(self._tmp, self.path)  # flushed to the disk first: a power loss leaves no empty result
+        except BaseException:
+            self.abort()
+            raise
         self._tmp = None
         return self.path
 

@@ -115,3 +115,86 @@ def test_a_read_only_or_virtual_file_system_is_not_said_to_be_full(tmp_path, mon
     monkeypatch.undo()
     if os.path.isdir("/proc/self"):  # a real virtual file system: no size, and not read-only
         assert atomic.free_bytes("/proc/self/r.h5") is None
+
+
+def _record_syncs(monkeypatch):
+    """Record, in order, each ``os.fsync`` (of a file or a folder, by inode) and ``os.replace``."""
+    import stat
+
+    import cmax.atomic as atomic
+
+    events, real_fsync, real_replace = [], os.fsync, os.replace
+
+    def fsync(fd):
+        st = os.fstat(fd)
+        events.append(("fsync", "folder" if stat.S_ISDIR(st.st_mode) else "file", st.st_ino))
+        real_fsync(fd)
+
+    def replace(src, dst):
+        events.append(("replace", os.stat(src).st_ino))
+        real_replace(src, dst)
+
+    monkeypatch.setattr(atomic.os, "fsync", fsync)
+    monkeypatch.setattr(atomic.os, "replace", replace)
+    return events
+
+
+def test_the_file_is_flushed_before_the_move_and_its_folder_after(tmp_path, monkeypatch):
+    """Without the flush a power loss could leave a result or checkpoint empty or truncated after the move."""
+    events = _record_syncs(monkeypatch)
+    target = tmp_path / "checkpoint.pt"
+    write_text_atomic(target, "weights")
+    ino, folder = target.stat().st_ino, tmp_path.stat().st_ino
+    assert events == [("fsync", "file", ino), ("replace", ino), ("fsync", "folder", folder)]
+    events.clear()
+    with atomic_path(tmp_path / "part.npz", sync=False) as tmp:  # a file checked when read back: not flushed
+        tmp.write_text("part")
+    assert [e[0] for e in events] == ["replace"] and (tmp_path / "part.npz").read_text() == "part"
+
+
+def test_a_file_system_that_cannot_flush_is_not_an_error_but_a_failed_flush_is(tmp_path, monkeypatch):
+    import errno
+
+    import cmax.atomic as atomic
+
+    target = tmp_path / "metrics.json"
+    for code in (errno.EINVAL, errno.ENOTSUP):
+        def cannot(fd, code=code):
+            raise OSError(code, os.strerror(code))
+        monkeypatch.setattr(atomic.os, "fsync", cannot)
+        write_text_atomic(target, f"written {code}")
+        assert target.read_text() == f"written {code}"
+
+    def failed(fd):
+        raise OSError(errno.EIO, "Input/output error")
+    monkeypatch.setattr(atomic.os, "fsync", failed)
+    with pytest.raises(OSError, match=r"Input/output error flushing .*metrics\.json.*\.tmp to the disk") as e:
+        write_text_atomic(target, "new")
+    assert e.value.errno == errno.EIO
+    assert target.read_text() == f"written {errno.ENOTSUP}" and [p.name for p in tmp_path.iterdir()] == ["metrics.json"]
+
+
+def test_a_result_file_is_flushed_and_a_failed_flush_leaves_no_temporary(tmp_path, monkeypatch):
+    import errno
+
+    import numpy as np
+
+    import cmax.atomic as atomic
+    from cmax.result_file import ResultWriter, WindowRecord
+
+    def record():
+        return WindowRecord(0.0, 0.01, np.zeros((2, 2, 3), np.float32), 1.0, 0.5, 0.1, 3, 10, "ok", 0, 10, {})
+
+    events = _record_syncs(monkeypatch)
+    with ResultWriter(tmp_path / "r.h5", 1, (2, 3)) as w:
+        w.write(0, record())
+    ino = (tmp_path / "r.h5").stat().st_ino
+    assert events == [("fsync", "file", ino), ("replace", ino), ("fsync", "folder", tmp_path.stat().st_ino)]
+
+    def failed(fd):
+        raise OSError(errno.EIO, "Input/output error")
+    monkeypatch.setattr(atomic.os, "fsync", failed)
+    with pytest.raises(OSError, match="Input/output error flushing"):
+        with ResultWriter(tmp_path / "r2.h5", 1, (2, 3)) as w:
+            w.write(0, record())
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r.h5"]
