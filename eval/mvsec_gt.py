@@ -56,8 +56,11 @@ def _as_ts(name: str, ts, n: int) -> np.ndarray:
         raise MvsecGTError(f"{name}: expected shape ({n},) to match its data, got {ts.shape}")
     if not np.all(np.isfinite(ts)):
         raise MvsecGTError(f"{name}: timestamps hold NaN/inf")
-    if n > 1 and np.any(np.diff(ts) < 0):
-        raise MvsecGTError(f"{name}: timestamps are not sorted (non-decreasing)")
+    steps = np.flatnonzero(np.diff(ts) <= 0)
+    if steps.size:  # (a repeated time, too: the evaluation, the baselines and cmax trajectory refuse those)
+        i = int(steps[0])
+        raise MvsecGTError(f"{name}: timestamps must be strictly increasing ({steps.size} step(s) repeat or go "
+                           f"back; {name}[{i}] = {float(ts[i])!r}, {name}[{i + 1}] = {float(ts[i + 1])!r})")
     return ts
 
 
@@ -105,8 +108,11 @@ def write_mvsec_gt(path, *, depth_image_rect, depth_image_rect_ts, pose, pose_ts
         depth_image_rect_ts: (D,) seconds.
         pose: (P, 4, 4) ``T_world_cam``; pose_ts: (P,) seconds.
         flow_dist: (F, 2, H, W) pixel displacement from ``flow_dist_ts[i]`` to ``flow_dist_ts[i+1]``
-            (float64; 0 = no GT); flow_dist_ts: (F,) seconds, strictly increasing.
+            (float64; 0 = no GT); flow_dist_ts: (F,) seconds.
         odometry, odometry_ts: optional (P', 4, 4) and (P',), written together or not at all.
+
+    Every ``*_ts`` must be finite and strictly increasing (a repeated time, which the evaluation refuses,
+    is refused here, naming the key and the first step).
         depth_image_raw: optional (D, H, W), shares ``depth_image_rect_ts``.
         blended_image_rect: optional (D, H, W, 3) uint8, shares ``depth_image_rect_ts``.
 
@@ -130,8 +136,6 @@ def write_mvsec_gt(path, *, depth_image_rect, depth_image_rect_ts, pose, pose_ts
     if not np.all(np.isfinite(flow)):
         raise MvsecGTError("flow_dist: holds NaN/inf (use 0 for pixels without GT, as MVSEC does)")
     flow_ts = _as_ts("flow_dist_ts", flow_dist_ts, flow.shape[0])
-    if flow.shape[0] > 1 and np.any(np.diff(flow_ts) <= 0):
-        raise MvsecGTError("flow_dist_ts: timestamps must be strictly increasing")
     datasets: dict[str, np.ndarray] = {
         "depth_image_rect": depth, "depth_image_rect_ts": depth_ts,
         "pose": pose, "pose_ts": pose_ts,

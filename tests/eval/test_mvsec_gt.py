@@ -114,7 +114,13 @@ def test_reader_flags_mismatched_resolution_and_ts_length(tmp_path):
     (dict(flow_dist_ts=np.array([0.0, 1.0, 1.0, 2.0, 3.0])), "strictly increasing"),
     (dict(pose=np.zeros((4, 4, 4))), "last row"),
     (dict(pose=np.tile(np.diag([1.0, 1.0, 1.5, 1.0]), (4, 1, 1))), r"pose\[0\] has max \|R\^T R - I\| = 1\.25"),
-    (dict(pose_ts=np.array([0.0, 2.0, 1.0, 3.0])), "not sorted"),
+    (dict(pose_ts=np.array([0.0, 2.0, 1.0, 3.0])), r"pose_ts: timestamps must be strictly increasing \(1 step\(s\) "
+                                                   r"repeat or go back; pose_ts\[1\] = 2\.0, pose_ts\[2\] = 1\.0\)"),
+    # repeated times: the evaluation refuses them (it only checked they did not decrease)
+    (dict(pose_ts=np.array([0.0, 1.0, 1.0, 3.0])), r"pose_ts: timestamps must be strictly .*pose_ts\[1\] = 1\.0"),
+    (dict(depth_image_rect_ts=np.array([0.0, 0.5, 0.5])), r"depth_image_rect_ts: timestamps must be strictly"),
+    (dict(odometry=np.tile(np.eye(4), (3, 1, 1)), odometry_ts=np.array([0.0, 0.0, 1.0])),
+     r"odometry_ts: timestamps must be strictly increasing \(1 step\(s\).*odometry_ts\[0\] = 0\.0"),
     (dict(depth_image_rect=np.zeros((3, H))), r"\(D, H, W\)"),
     (dict(depth_image_rect_ts=np.array([0.0, np.nan, 1.0])), "NaN"),
     (dict(odometry=np.tile(np.eye(4), (2, 1, 1))), "together"),
