@@ -48,6 +48,7 @@ __all__ = [
     "DEFAULT_SENSOR_SIZE",
     "MvsecData",
     "MvsecFormatError",
+    "seconds_problem",
     "write_mvsec_data",
 ]
 
@@ -64,6 +65,15 @@ class MvsecFormatError(ValueError):
 
 def _group_key(camera: str, name: str) -> str:
     return f"davis/{camera}/{name}"
+
+
+def seconds_problem(ends) -> str | None:
+    """Why the times ``ends`` (a key's first and last) are not an MVSEC file's seconds, or None: they lie beyond
+    :data:`cmax.events.MAX_GUESSED_TIME_S` read as seconds (microseconds stored, say: every window's timing would
+    be a million times too long, its flow as much too slow). ``cmax solve`` refuses such events; ``cmax info``
+    warns of them."""
+    note = implausible_time(ends, "s")
+    return None if note is None else f"times {note}: MVSEC files hold seconds"
 
 
 def hdf5_kind(f: h5py.File) -> str | None:
@@ -259,12 +269,11 @@ class MvsecData:
                                    f"{exc}") from exc
 
     def _check_seconds(self, name: str, ends) -> None:
-        """MvsecFormatError where the times ``ends`` (the first and last) of ``name`` lie beyond
-        :data:`cmax.events.MAX_GUESSED_TIME_S` read as the format's seconds (microseconds stored, say: every
-        window's timing would be a million times too long, its flow as much too slow)."""
-        note = implausible_time(ends, "s")
-        if note is not None:
-            raise self._err(name, f"times {note}: MVSEC files hold seconds")
+        """MvsecFormatError where the times ``ends`` (the first and last) of ``name`` are not the format's
+        seconds (:func:`seconds_problem`)."""
+        problem = seconds_problem(ends)
+        if problem is not None:
+            raise self._err(name, problem)
 
     def _check_time_resolution(self, name: str, dtype, ends, what: str, lost: str) -> None:
         """MvsecFormatError where times of a float ``dtype`` narrower than float64 are over a millisecond apart at

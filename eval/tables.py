@@ -46,6 +46,7 @@ __all__ = [
     "depth_table",
     "egomotion_table",
     "flow_table",
+    "check_metrics_format",
     "load_results",
     "results_tables",
     "tables_from_dirs",
@@ -317,25 +318,26 @@ def _windows_evaluated(data: dict) -> int | None:
     return None
 
 
-def _check_format(path: Path, data: dict) -> None:
+def check_metrics_format(path, data: dict, *, reader: str = "these tables read", verb: str = "tabulate",
+                         hint: str = "; pass folders of cmax evaluate outputs") -> None:
     """TableError naming ``path`` where its ``format`` is not ``cmax evaluate``'s (another tool's metrics.json,
-    found by the recursive search) or its ``format_version`` is newer than the one these tables read (or is no
-    positive integer). A file without them (written by hand) is read as the current version."""
+    found by the recursive search) or its ``format_version`` is newer than the one ``reader`` reads (or is no
+    positive integer). A file without them (written by hand) is read as the current version. ``reader``,
+    ``verb`` and ``hint`` word the message for another command than cmax tables (``cmax info`` uses it)."""
     from eval.evaluate import METRICS_FORMAT, METRICS_VERSION
 
     fmt = data.get("format")
     if fmt is not None and fmt != METRICS_FORMAT:
-        raise TableError(f"{path}: format {fmt!r} is not a cmax evaluation's ({METRICS_FORMAT!r}); pass folders of "
-                         "cmax evaluate outputs")
+        raise TableError(f"{path}: format {fmt!r} is not a cmax evaluation's ({METRICS_FORMAT!r}){hint}")
     if "format_version" not in data:
         return
     version = data["format_version"]
     if isinstance(version, bool) or not isinstance(version, int) or version < 1:
-        raise TableError(f"{path}: format_version is {version!r}, not a format version (a positive integer; these "
-                         f"tables read format_version {METRICS_VERSION})")
+        raise TableError(f"{path}: format_version is {version!r}, not a format version (a positive integer; {reader} "
+                         f"format_version {METRICS_VERSION})")
     if version > METRICS_VERSION:
-        raise TableError(f"{path}: format_version {version}: written by a newer cmax evaluate, and these tables read "
-                         f"format_version {METRICS_VERSION} (at most); tabulate it with that cmax, or a later one")
+        raise TableError(f"{path}: format_version {version}: written by a newer cmax evaluate, and {reader} "
+                         f"format_version {METRICS_VERSION} (at most); {verb} it with that cmax, or a later one")
 
 
 def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Results:
@@ -371,7 +373,7 @@ def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Resu
             raise TableError(f"{path}: cannot read ({exc})") from exc
         if not isinstance(data, dict):
             raise TableError(f"{path}: top level must be an object")
-        _check_format(path, data)
+        check_metrics_format(path, data)
         try:
             method = str(data.get("method") or path.parent.name)
             if "sequence" not in data:

@@ -47,7 +47,8 @@ MVSEC layout (:func:`eval.simulator.simulate`); ``cmax simulate --list`` lists t
 flow network (:func:`learned.train.train`); ``cmax predict --checkpoint C --data D --dt 1|4 --out
 RESULT.h5`` writes its flow as a result file (:func:`learned.predict.predict`) for ``cmax evaluate``.
 
-``cmax info PATH [PATH ...] [--json]`` says what a file or folder of the toolkit holds (:mod:`scripts.info`).
+``cmax info PATH [PATH ...] [--json] [--time-unit s|ms|us|ns]`` says what a file or folder of the toolkit holds
+(:mod:`scripts.info`).
 """
 
 from __future__ import annotations
@@ -1636,6 +1637,9 @@ def _add_info(p: argparse.ArgumentParser) -> None:
                    help="event file (.npz), MVSEC data or ground-truth file, result file, checkpoint (.pt), "
                         "calibration folder or camchain yaml, evaluation folder, training run folder")
     p.add_argument("--json", action="store_true", help="print one JSON object per path instead")
+    p.add_argument("--time-unit", choices=tuple(TIME_UNITS), default=None,
+                   help="the unit of an .npz's t, as cmax solve --time-unit (default: integers microseconds, "
+                        "floating-point values seconds; the other kinds of file keep their own)")
 
 
 def _run_info(args) -> int:
@@ -1646,7 +1650,7 @@ def _run_info(args) -> int:
     failed = 0
     for path in args.paths:  # a path that cannot be described is said so, and the others still are
         try:
-            facts = describe(path)
+            facts = describe(path, args.time_unit)
         except (ValueError, KeyError, OSError) as exc:  # InfoError, and the readers' errors naming the file
             print(f"cmax: error: {' '.join(str(exc).split())}", file=sys.stderr, flush=True)
             failed += 1

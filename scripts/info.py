@@ -47,12 +47,23 @@ def _span(ts) -> dict:
     return {"count": int(ts.size), "first_s": float(ts[0]), "last_s": float(ts[-1])}
 
 
-def _events_npz(path: Path) -> dict:
-    from cmax.events import load_npz
+def _events_npz(path: Path, time_unit: str | None = None) -> dict:
+    import re
 
-    ev = load_npz(path)
+    from cmax.events import EventsError, load_npz
+
+    try:
+        ev = load_npz(path, time_unit=time_unit)
+    except EventsError as exc:  # its hint names cmax solve's option: this command has it too
+        text = re.sub(r"cmax solve --time-unit( \w+)?", lambda m: f"cmax info --time-unit{m[1] or ''}, as for cmax "
+                      "solve", str(exc))
+        if text == str(exc):
+            raise
+        raise EventsError(text) from exc
     n = len(ev)
     out = {"kind": "events", "events": n, "sensor_size": None if ev.sensor_size is None else list(ev.sensor_size)}
+    if time_unit is not None:
+        out["time_unit"] = time_unit
     if n:
         out.update(first_s=float(ev.t[0]), last_s=float(ev.t[-1]), positive_fraction=float(np.mean(ev.p > 0)),
                    max_x=float(ev.x.max()), max_y=float(ev.y.max()))
@@ -67,8 +78,17 @@ def _shaped(path: Path, ds: h5py.Dataset, ndim: int, layout: str) -> h5py.Datase
     return ds
 
 
+def _seconds_warning(key: str, ends) -> list[str]:
+    """``["KEY: times ...: MVSEC files hold seconds"]`` where the times ``ends`` are not seconds
+    (:func:`cmax.mvsec.seconds_problem`, the check ``cmax solve`` refuses such events by), else ``[]``."""
+    from cmax.mvsec import seconds_problem
+
+    problem = seconds_problem(ends)
+    return [] if problem is None else [f"{key}: {problem}"]
+
+
 def _mvsec_data(path: Path, f: h5py.File) -> dict:
-    cams = {}
+    cams, warnings = {}, []
     for cam in ("left", "right"):
         group = f.get(f"davis/{cam}")
         if not isinstance(group, h5py.Group) or not isinstance(group.get("events"), h5py.Dataset):
@@ -79,6 +99,8 @@ def _mvsec_data(path: Path, f: h5py.File) -> dict:
         entry = {"events": int(ev.shape[0])}
         if ev.shape[0]:
             entry.update(first_s=float(ev[0, 2]), last_s=float(ev[-1, 2]))
+            warnings += [f"{w} (cmax solve refuses this file)"
+                         for w in _seconds_warning(f"davis/{cam}/events", (entry["first_s"], entry["last_s"]))]
         if isinstance(group.get("image_raw"), h5py.Dataset):
             img = _shaped(path, group["image_raw"], 3, "(M, H, W)")
             entry["sensor_size"] = [int(v) for v in img.shape[1:3]]
@@ -88,7 +110,7 @@ def _mvsec_data(path: Path, f: h5py.File) -> dict:
         if entry["imu"] and isinstance(group.get("imu_ts"), h5py.Dataset):
             entry.update(_imu(group["imu"][()], group["imu_ts"][()]))
         cams[cam] = entry
-    return {"kind": "mvsec_data", "cameras": cams}
+    return {"kind": "mvsec_data", "cameras": cams, "warnings": warnings}
 
 
 def _imu(imu, ts) -> dict:
@@ -113,14 +135,16 @@ _GT_KEYS = (("depth_image_rect", "depth_image_rect_ts"), ("depth_image_raw", "de
 
 def _mvsec_gt(path: Path, f: h5py.File) -> dict:
     group = f["davis/left"]
-    keys = {}
+    keys, warnings = {}, []
     for key, ts_key in _GT_KEYS:
         if isinstance(group.get(key), h5py.Dataset):
             entry = {"shape": [int(v) for v in group[key].shape]}
             if isinstance(group.get(ts_key), h5py.Dataset):
                 entry.update(_span(_shaped(path, group[ts_key], 1, "(M,)")[...]))
+                if entry["count"]:
+                    warnings += _seconds_warning(f"davis/left/{ts_key}", (entry["first_s"], entry["last_s"]))
             keys[key] = entry
-    return {"kind": "mvsec_gt", "keys": keys}
+    return {"kind": "mvsec_gt", "keys": keys, "warnings": warnings}
 
 
 def _result(path: Path) -> dict:
@@ -212,6 +236,12 @@ def _evaluation(path: Path) -> dict:
         raise InfoError(f"{path / 'metrics.json'}: not JSON ({exc})") from exc
     if not isinstance(m, dict):
         raise InfoError(f"{path / 'metrics.json'}: not an evaluation (a JSON {type(m).__name__}, not an object)")
+    from eval.tables import TableError, check_metrics_format
+
+    try:  # (cmax tables' check: another tool's metrics.json, or a newer cmax evaluate's, whose fields may mean else)
+        check_metrics_format(path / "metrics.json", m, reader="cmax info reads", verb="describe", hint="")
+    except TableError as exc:
+        raise InfoError(str(exc)) from exc
     for key in ("sequence_metrics", "files"):
         if not isinstance(m.get(key, {}), dict):
             raise InfoError(f"{path / 'metrics.json'}: not an evaluation ({key} is a JSON "
@@ -250,9 +280,10 @@ def _parts(path: Path) -> dict:
             "method": attrs.get("method") if isinstance(attrs, dict) else None}
 
 
-def describe(path: str | os.PathLike) -> dict:
+def describe(path: str | os.PathLike, time_unit: str | None = None) -> dict:
     """The facts of ``path`` (module docstring), with ``path`` and ``kind``. Raises :class:`InfoError` for a
-    path of no known kind, and the readers' own errors (naming the file) for a damaged one."""
+    path of no known kind, and the readers' own errors (naming the file) for a damaged one. ``time_unit``: an
+    .npz's unit of t, as ``cmax solve --time-unit`` (None: integers are microseconds, floats seconds)."""
     path = Path(path)
     if not path.exists():
         raise InfoError(f"{path}: no such file or folder")
@@ -278,7 +309,7 @@ def describe(path: str | os.PathLike) -> dict:
     elif not path.is_file():  # a named pipe or a device: reading it could wait for ever
         raise InfoError(f"{path}: not a regular file or folder")
     elif path.suffix.lower() == ".npz":
-        facts = _events_npz(path)
+        facts = _events_npz(path, time_unit)
     elif path.suffix.lower() in (".pt", ".pth"):
         facts = _checkpoint(path)
     elif path.suffix.lower() in (".yaml", ".yml"):
@@ -320,7 +351,9 @@ def format_info(facts: dict) -> list[str]:
     """Lines for a person: the first names the file and its kind, the others are indented."""
     kind, path = facts["kind"], facts["path"]
     if kind == "events":
-        lines = [f"{path}: events (npz)", f"  {facts['events']:,} events{_seconds(facts)}{_size(facts['sensor_size'])}"]
+        unit = f", t read as {facts['time_unit']}" if "time_unit" in facts else ""
+        lines = [f"{path}: events (npz{unit})",
+                 f"  {facts['events']:,} events{_seconds(facts)}{_size(facts['sensor_size'])}"]
         if facts["events"]:
             lines.append(f"  {100 * facts['positive_fraction']:.1f} % positive; largest x {facts['max_x']:g}, "
                          f"y {facts['max_y']:g}")
@@ -340,14 +373,14 @@ def format_info(facts: dict) -> list[str]:
                 extra.append(imu + (")" if "imu_samples" in e else ""))
             lines.append(f"  {cam}: {e['events']:,} events{_seconds(e)}{_size(e.get('sensor_size'))}"
                          + (f"; {', '.join(extra)}" if extra else ""))
-        return lines
+        return lines + [f"  warning: {w}" for w in facts.get("warnings", [])]
     if kind == "mvsec_gt":
         lines = [f"{path}: MVSEC ground truth (davis/left)"]
         for key, e in facts["keys"].items():
             lines.append(f"  {key}: {' x '.join(map(str, e['shape']))}{_seconds(e)}")
         if not facts["keys"]:
             lines.append(f"  none of {', '.join(k for k, _ in _GT_KEYS)}")
-        return lines
+        return lines + [f"  warning: {w}" for w in facts.get("warnings", [])]
     if kind == "result":
         flagged = ", ".join(f"{k} {v}" for k, v in sorted(facts["flagged"].items()))
         lines = [f"{path}: result file, method {facts['method']}",

@@ -238,3 +238,70 @@ def test_unfinished_runs_and_a_folder_of_sequences(files, tmp_path, capsys, monk
     (tmp_path / "ev" / ".evaluate_parts" / "windows.jsonl").write_text('{"k": 0}\n{"k": 1}\n')
     rc, out, _ = cli(capsys, tmp_path / "ev")
     assert rc == 0 and "ev: an unfinished evaluation: 2 windows done; run cmax evaluate again with --resume" in out
+
+
+def test_a_metrics_json_of_another_format_or_a_newer_version_is_refused(files, tmp_path, capsys):
+    """cmax info described any metrics.json as an evaluation; it now has cmax tables' check of format and
+    format_version (eval.tables.check_metrics_format), worded for info."""
+    import shutil
+
+    from eval.evaluate import METRICS_VERSION
+
+    ev = tmp_path / "ev"
+    shutil.copytree(files["eval"], ev)
+    m = json.loads((ev / "metrics.json").read_text())
+    assert m["format_version"] == METRICS_VERSION
+    for change, message in (
+            (dict(format="lightning-metrics"),
+             "format 'lightning-metrics' is not a cmax evaluation's ('cmax-metrics')"),
+            (dict(format_version=METRICS_VERSION + 1),
+             f"format_version {METRICS_VERSION + 1}: written by a newer cmax evaluate, and cmax info reads "
+             f"format_version {METRICS_VERSION} (at most); describe it with that cmax, or a later one"),
+            (dict(format_version="1"), f"format_version is '1', not a format version (a positive integer; cmax info "
+                                       f"reads format_version {METRICS_VERSION})")):
+        (ev / "metrics.json").write_text(json.dumps({**m, **change}))
+        rc, out, err = cli(capsys, ev)
+        assert rc == 2 and out == "" and err == f"cmax: error: {ev / 'metrics.json'}: {message}\n", err
+
+
+def test_mvsec_times_in_microseconds_are_warned_of(tmp_path, capsys):
+    """An MVSEC data file whose event times are microseconds (the format's are seconds), which cmax solve
+    refuses, was described without a word; so were GT times in microseconds. A warning line (and a JSON
+    "warnings" entry) now says so, by cmax solve's check (cmax.mvsec.seconds_problem)."""
+    data, gt = tmp_path / "us_data.hdf5", tmp_path / "us_gt.hdf5"
+    with h5py.File(data, "w") as f:
+        f["davis/left/events"] = np.array([[1.0, 1.0, 1.5e15, 1.0], [2.0, 2.0, 1.5e15 + 2e6, -1.0]])
+    with h5py.File(gt, "w") as f:
+        f["davis/left/pose"] = np.tile(np.eye(4), (2, 1, 1))
+        f["davis/left/pose_ts"] = np.array([1.5e15, 1.5e15 + 1e5])
+    rc, out, err = cli(capsys, data, gt)
+    assert rc == 0, err
+    assert ("  warning: davis/left/events: times reach 1.5e+15 s, 47,532,132 years after 1970; as us they reach "
+            "1.5e+09 s (the year 2018): MVSEC files hold seconds (cmax solve refuses this file)") in out.splitlines()
+    assert ("  warning: davis/left/pose_ts: times reach 1.5e+15 s, 47,532,132 years after 1970; as us they reach "
+            "1.5e+09 s (the year 2018): MVSEC files hold seconds") in out.splitlines()
+    rc, out, err = cli(capsys, "--json", data)
+    assert rc == 0 and json.loads(out)["warnings"][0].startswith("davis/left/events: times reach 1.5e+15 s")
+    with h5py.File(data, "a") as f:
+        f["davis/left/events"][:, 2] = [1.5e9, 1.5e9 + 2.0]  # seconds: no warning
+    rc, out, err = cli(capsys, "--json", data)
+    assert rc == 0 and json.loads(out)["warnings"] == []
+
+
+def test_an_npz_of_epoch_nanoseconds_names_the_option_of_info_and_takes_it(tmp_path, capsys):
+    """The refusal of epoch nanoseconds read as microseconds named `cmax solve --time-unit`, an option info did
+    not have: info now has --time-unit (solve's choices) and its hint names it."""
+    path = tmp_path / "ns.npz"
+    t = 1_600_000_000_000_000_000 + np.arange(0, 2_000_000_000, 500_000_000, dtype=np.int64)
+    np.savez(path, t=t, x=np.arange(4.0), y=np.zeros(4), p=np.array([1, 0, 1, 1]), sensor_size=np.array([4, 8]))
+    rc, out, err = cli(capsys, path)
+    assert rc == 2 and out == "" and err.endswith(
+        "as ns they reach 1.6e+09 s (the year 2021): give the unit (time_unit='ns'; cmax info --time-unit ns, as for "
+        "cmax solve)\n"), err
+    rc, out, err = cli(capsys, "--time-unit", "ns", path)
+    assert rc == 0, err
+    assert out.splitlines()[:2] == [f"{path}: events (npz, t read as ns)",
+                                    "  4 events, 1600000000.000000-1600000001.500000 s (1.500 s), 4 x 8 (H x W)"]
+    with pytest.raises(SystemExit):
+        main(["info", "--time-unit", "fortnights", str(path)])
+    assert "invalid choice: 'fortnights'" in capsys.readouterr().err
