@@ -300,8 +300,10 @@ def _check_patch_size(args, config, sensor_size) -> None:
 
 def _solver_config(args):
     """The method's config (``PatchFlowConfig`` / ``EgomotionConfig``) of the options and the ``--set`` items
-    (applied after them), a field set either way checked by its option's check (:func:`_check_warm_chain`;
-    the patch size needs the sensor: :func:`_check_patch_size`)."""
+    (applied after them), a field set either way checked by its option's check (:func:`_check_warm_chain`,
+    rigid_init's method; the patch size needs the sensor: :func:`_check_patch_size`). The other rigid-solve
+    fields of ``EgomotionConfig``, which it shares with ``--method rotation``, are taken there (and recorded)
+    though that solver does not read them."""
     if args.method == "patch":
         config = PatchFlowConfig() if args.patch_size is None else PatchFlowConfig(patch_size=int(args.patch_size))
         return _with_settings(config, args.settings)
@@ -315,6 +317,10 @@ def _solver_config(args):
     item = _set_item(args.settings, "warm_chain")
     if item is not None and config.warm_chain != 0:  # (0: off, the config's default)
         _check_warm_chain(args, config.warm_chain, f"--set {item!r}")
+    item = _set_item(args.settings, "rigid_init")
+    if item is not None and args.method not in ("egomotion", "stereo-egomotion"):  # (--rigid-init's check)
+        raise CliError(f"--set {item!r} applies to --method egomotion|stereo-egomotion, as --rigid-init (--method "
+                       f"{args.method} has no rigid solve to start; it was ignored)")
     return config
 
 

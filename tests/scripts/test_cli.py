@@ -396,6 +396,10 @@ def _float32_npz(tmp_path):
                                                                           "(the egomotion methods' depth grids are"),
         (lambda p: _npz(p), ["--method", "rotation", "--set", "warm_chain=4"],
          "--set 'warm_chain=4' applies to --method egomotion|stereo-egomotion"),
+        # (it was taken and ignored there, while --rigid-init is refused)
+        (lambda p: _npz(p), ["--method", "rotation", "--set", "rigid_init=sweep"],
+         "--set 'rigid_init=sweep' applies to --method egomotion|stereo-egomotion, as --rigid-init (--method "
+         "rotation has no rigid solve to start; it was ignored)"),
         (lambda p: _npz(p), ["--method", "egomotion", "--set", "warm_chain=1"],
          "--set 'warm_chain=1': warm-start chains of L >= 2 windows"),
         (lambda p: _npz(p), ["--method", "egomotion", "--warm-start", "-1"],
