@@ -49,10 +49,18 @@ def training_statistics(gt_paths: Sequence) -> TrainingStatistics:
     """Mean GT depth and mean camera velocity over the ``*_gt.hdf5`` files of the training sequences.
 
     Raises:
-        MvsecGTError: a file without depth or pose, or no valid depth pixel / pose pair at all.
+        MvsecGTError: a file without depth or pose, or no valid depth pixel / pose pair at all, or one file
+            given twice (under any name: its frames and poses would count twice in the means).
     """
     if not gt_paths:
         raise MvsecGTError("training_statistics needs at least one GT file")
+    seen: dict = {}
+    for path in gt_paths:
+        key = Path(path).resolve()
+        if key in seen:
+            same = "" if str(seen[key]) == str(path) else f" (as {seen[key]})"
+            raise MvsecGTError(f"{path}: given twice{same}: its depth and poses would count twice in the means")
+        seen[key] = path
     depth_sum, depth_n = 0.0, 0
     vel_sum, vel_n = np.zeros(3), 0
     for path in gt_paths:

@@ -187,3 +187,18 @@ def test_cli(tmp_path, capsys, monkeypatch):
     assert main(run) == 0
     saved = json.loads((tmp_path / "s7.json").read_text())
     assert saved["train_gt"] == ["a_gt.hdf5"] and saved["mean_depth_m"] == pytest.approx(5.0, abs=0.01)
+
+
+def test_a_gt_file_given_twice_is_refused(tmp_path):
+    """One training file listed twice (or under another name) counted twice in the mean depth and velocity,
+    without a word: an error naming the file, and both names."""
+    rng = np.random.default_rng(0)
+    a = _gt(tmp_path / "a_gt.hdf5", 2.0, 4.0, rng)
+    b = _gt(tmp_path / "b_gt.hdf5", 1.0, 2.0, rng)
+    assert training_statistics([a, b]).n_pose_pairs == 20
+    with pytest.raises(MvsecGTError, match=r"a_gt\.hdf5: given twice: its depth and poses would count twice"):
+        training_statistics([a, b, a])
+    other = tmp_path / "sub" / ".." / "a_gt.hdf5"
+    (tmp_path / "sub").mkdir()
+    with pytest.raises(MvsecGTError, match=rf"given twice \(as {a}\)"):
+        training_statistics([a, other])
