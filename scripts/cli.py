@@ -1713,19 +1713,42 @@ _INTERRUPTED = {
 
 
 
-def _disk_full_kept(args, room: str = "once there is room") -> str:
-    """What a command stopped by a full disk (or, with ``room`` saying what to change, a lack of memory) left
-    and how to go on: as after an interrupt, but a training run keeps its last periodic checkpoint (not one of
-    the step under way)."""
+def _disk_full_kept(args) -> str:
+    """What a command stopped by a full disk left and how to go on: as after an interrupt, but a training run
+    keeps its last periodic checkpoint (not one of the step under way)."""
     if args.command == "train":
         if not (Path(args.out) / "checkpoint.pt").is_file():
-            return f"no checkpoint was written yet: run again without --resume {room}"
-        return f"the run's last checkpoint is kept, run again with --resume {room} to continue from it"
+            return "no checkpoint was written yet: run again without --resume once there is room"
+        return "the run's last checkpoint is kept, run again with --resume once there is room to continue from it"
     if args.command in ("solve", "evaluate", "predict"):
-        return f"finished windows are kept, run again with --resume {room} to continue"
+        return "finished windows are kept, run again with --resume once there is room to continue"
     if args.command == "demo":
-        return f"the simulated sequences finished so far are cached; rerun {room}"
-    return f"nothing was written; run again {room}"
+        return "the simulated sequences finished so far are cached; rerun once there is room"
+    return "nothing was written; run again once there is room"
+
+
+def _out_of_memory_kept(args) -> str:
+    """What a command stopped by a MemoryError left and how to go on. A resume continues only the same windows
+    and settings (``--resume`` refuses others), so with it only the memory may change; less work at once (fewer
+    events per window, a smaller batch) is a new run."""
+    if args.command == "train":
+        if not (Path(args.out) / "checkpoint.pt").is_file():
+            return ("no checkpoint was written yet: run again without --resume with more memory free, or with a "
+                    "smaller batch_size or num_events (--config)")
+        return ("the run's last checkpoint is kept, run again with --resume with more memory free (num_workers may "
+                "change on a resume) to continue from it; a smaller batch_size or num_events is a new run, in "
+                "another run folder")
+    if args.command == "solve":
+        return ("finished windows are kept, run again with --resume with more memory free or fewer --jobs to "
+                "continue; other windows (fewer events per window, a shorter --window-ms) are a new run "
+                "(--overwrite)")
+    if args.command in ("evaluate", "predict"):
+        return "finished windows are kept, run again with --resume with more memory free to continue"
+    if args.command == "demo":
+        return ("the simulated sequences finished so far are cached; rerun with more memory free or fewer --jobs "
+                "(--quick: shorter sequences)")
+    return ("nothing was written; run again with less to hold at once (a shorter sequence, fewer events) or more "
+            "memory free")
 
 
 def _interrupted(args) -> str:
@@ -1796,8 +1819,7 @@ def main(argv: list[str] | None = None, *, nested: bool = False) -> int:
         if nested:
             raise
         what = " ".join(str(exc).split()) or "an allocation failed"
-        less = "with less to hold at once (a shorter sequence, fewer events per window, a smaller batch) or more memory"
-        print(f"cmax: error: out of memory ({what}); {_disk_full_kept(args, less)}", file=sys.stderr)
+        print(f"cmax: error: out of memory ({what}); {_out_of_memory_kept(args)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         if nested:

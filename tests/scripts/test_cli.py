@@ -557,8 +557,12 @@ def test_running_out_of_memory_says_what_was_kept(tmp_path, capsys, monkeypatch)
     rc, _, err = _run(capsys, npz, "--out", tmp_path / "r.h5", "--window-ms", 30)
     assert rc == 2 and "Traceback" not in err
     assert err.strip() == ("cmax: error: out of memory (Unable to allocate 1.46 TiB for an array); finished windows "
-                           "are kept, run again with --resume with less to hold at once (a shorter sequence, fewer "
-                           "events per window, a smaller batch) or more memory to continue")
+                           "are kept, run again with --resume with more memory free or fewer --jobs to continue; other "
+                           "windows (fewer events per window, a shorter --window-ms) are a new run (--overwrite)")
+    # the advice holds: --resume with the same windows continues (it refuses other windows or settings)
+    monkeypatch.undo()
+    rc, stdout, err = _run(capsys, npz, "--out", tmp_path / "r.h5", "--window-ms", 30, "--resume", "--jobs", 1)
+    assert rc == 0 and "3 windows (2 solved now, 1 reused)" in stdout, err
 
     def simulate(*args, **kwargs):
         raise MemoryError()
@@ -570,6 +574,24 @@ def test_running_out_of_memory_says_what_was_kept(tmp_path, capsys, monkeypatch)
     assert rc == 2 and err.startswith("cmax: error: out of memory (an allocation failed); nothing was written; run "
                                       "again with less to hold"), err
     assert not out.exists() or not any(out.iterdir())
+
+
+def test_running_out_of_memory_in_training_advises_what_a_resume_allows(tmp_path):
+    """A resumed training run refuses another batch_size or num_events (they change what is trained): the advice
+    after a MemoryError was "run again with --resume with ... a smaller batch", which a resume then refused."""
+    import argparse
+
+    from learned.train import _RESUMABLE_CHANGES
+    from scripts.cli import _out_of_memory_kept
+
+    args = argparse.Namespace(command="train", out=str(tmp_path))
+    fresh = _out_of_memory_kept(args)
+    assert "--resume" not in fresh.replace("without --resume", "") and "smaller batch_size" in fresh
+    (tmp_path / "checkpoint.pt").write_bytes(b"")
+    kept = _out_of_memory_kept(args)
+    assert kept.startswith("the run's last checkpoint is kept, run again with --resume with more memory free")
+    assert "batch_size or num_events is a new run" in kept
+    assert "num_workers" in _RESUMABLE_CHANGES and not {"batch_size", "num_events"} & set(_RESUMABLE_CHANGES)
 
 
 def test_an_output_file_system_that_cannot_be_written_is_said_so(tmp_path, capsys, monkeypatch):
