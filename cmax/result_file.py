@@ -368,9 +368,26 @@ def _version_problem(path: Path, f: h5py.File) -> str | None:
     return None
 
 
+#: The files (by :func:`_identity`) whose ``format_version`` this process found readable: the per-window readers
+#: (:func:`read_window_flow`, called once per window by the evaluation and the teacher datasets) open the file
+#: each time, and reading the attributes again took about as long as reading a 260 x 346 window's flow.
+_VERSION_READABLE: set = set()
+_VERSION_READABLE_MAX = 256
+
+
+def _identity(f: h5py.File):
+    """The open file ``f`` as the file system knows it (device, inode, size, change times), or None where its
+    descriptor cannot be had (another HDF5 driver): a file replaced or edited since is another."""
+    try:
+        st = os.fstat(f.id.get_vfd_handle())
+    except (OSError, TypeError, ValueError, AttributeError):
+        return None
+    return st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns
+
+
 def _open(path: Path) -> h5py.File:
     """``path`` open for reading; ResultFileError naming it where it is missing, not HDF5, or of a
-    ``format_version`` this cmax cannot read (:func:`_version_problem`)."""
+    ``format_version`` this cmax cannot read (:func:`_version_problem`; checked once per file and change)."""
     if not path.exists():
         raise ResultFileError(f"{path}: no such file")
     try:
@@ -378,6 +395,9 @@ def _open(path: Path) -> h5py.File:
     except OSError as exc:
         raise ResultFileError(f"{path}: cannot open as HDF5 (not HDF5, or truncated): {exc}") from exc
     try:
+        key = _identity(f)
+        if key is not None and key in _VERSION_READABLE:
+            return f
         problem = _version_problem(path, f)
     except BaseException:
         f.close()
@@ -385,6 +405,10 @@ def _open(path: Path) -> h5py.File:
     if problem:
         f.close()
         raise ResultFileError(problem)
+    if key is not None:
+        if len(_VERSION_READABLE) >= _VERSION_READABLE_MAX:
+            _VERSION_READABLE.clear()
+        _VERSION_READABLE.add(key)
     return f
 
 

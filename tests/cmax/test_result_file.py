@@ -320,6 +320,32 @@ def test_a_newer_or_unknown_format_version_is_refused_and_a_missing_one_read(tmp
     _assert_same(read_result(path), _result())
 
 
+def test_the_format_version_is_checked_once_per_file_not_per_window(tmp_path, monkeypatch):
+    """read_window_flow / read_window_array open the file for every window (the evaluation, the teacher datasets):
+    the version check, about as long as reading a 260 x 346 window's flow, was made every time. It is made once
+    per file, and again for a file replaced or edited since."""
+    import cmax.result_file as rf
+    from cmax.result_file import FORMAT_VERSION
+
+    calls = []
+    real = rf._version_problem
+    monkeypatch.setattr(rf, "_version_problem", lambda path, f: calls.append(path) or real(path, f))
+    path = write_result(tmp_path / "r.h5", _result())
+    for k in range(K):
+        read_window_flow(path, k)
+        read_window_array(path, "angular_velocity_rad_per_s", k)
+    assert len(calls) == 1
+    with h5py.File(path, "a") as f:  # edited in place: checked again, and refused
+        f.attrs["format_version"] = FORMAT_VERSION + 1
+    st = path.stat()  # (its change time: on a file system of coarse timestamps the edit may share the write's tick)
+    os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    with pytest.raises(ResultFileError, match="written by a newer cmax"):
+        read_window_flow(path, 0)
+    write_result(path, _result())  # replaced (atomically: a new file)
+    read_window_flow(path, 0)  # checked again
+    assert len(calls) == 3
+
+
 def test_a_window_of_an_array_that_holds_no_numbers_is_named(tmp_path):
     """read_window_array of an extra array of strings (or a scalar dataset) named neither file nor key (a bare
     ValueError, or h5py's TypeError for the scalar)."""
