@@ -304,6 +304,8 @@ def _solver_config(args):
     rigid_init's method; the patch size needs the sensor: :func:`_check_patch_size`). The other rigid-solve
     fields of ``EgomotionConfig``, which it shares with ``--method rotation``, are taken there (and recorded)
     though that solver does not read them."""
+    if args.warm_start is not None:  # (before the patch method's return: it refuses --warm-start too)
+        _check_warm_chain(args, int(args.warm_start), "--warm-start")
     if args.method == "patch":
         config = PatchFlowConfig() if args.patch_size is None else PatchFlowConfig(patch_size=int(args.patch_size))
         return _with_settings(config, args.settings)
@@ -311,7 +313,6 @@ def _solver_config(args):
 
     config = EgomotionConfig() if args.rigid_init is None else EgomotionConfig(rigid_init=args.rigid_init)
     if args.warm_start is not None:
-        _check_warm_chain(args, int(args.warm_start), "--warm-start")
         config = dataclasses.replace(config, warm_chain=int(args.warm_start))
     config = _with_settings(config, args.settings)
     item = _set_item(args.settings, "warm_chain")

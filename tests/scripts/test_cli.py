@@ -404,6 +404,8 @@ def _float32_npz(tmp_path):
          "--set 'warm_chain=1': warm-start chains of L >= 2 windows"),
         (lambda p: _npz(p), ["--method", "egomotion", "--warm-start", "-1"],
          "--warm-start: warm-start chains of L >= 2"),
+        # the default method too (7d0e829 moved the check where --method patch never reached it: ignored)
+        (lambda p: _npz(p), ["--warm-start", "4"], "--warm-start applies to --method egomotion|stereo-egomotion"),
         (lambda p: p / "events.txt", [], "EVENTS must be an MVSEC"),
         (lambda p: _npz(p), ["--window-ms", "0"], "--window-ms must be a positive number"),
         (lambda p: _npz(p), ["--window-ms", "-5"], "--window-ms must be a positive number"),
