@@ -84,6 +84,7 @@ import socket
 import threading
 import time
 import zipfile
+import zlib
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -469,8 +470,8 @@ def _check_checkpoint_archive(path: Path, data: bytes) -> None:
                 with archive.open(info) as member:  # (its CRC-32 compared at the end; a block at a time)
                     while member.read(1 << 24):
                         pass
-            except (zipfile.BadZipFile, OSError, ValueError, EOFError, NotImplementedError,
-                    UnicodeDecodeError) as exc:
+            except (zipfile.BadZipFile, OSError, ValueError, EOFError, NotImplementedError, UnicodeDecodeError,
+                    zlib.error) as exc:  # (zlib's: a compressed member, a checkpoint zipped again, torch loads those)
                 raise CheckpointError(f"{path}: the checkpoint is damaged: its member {info.filename!r} does not "
                                       f"read back as written ({' '.join(str(exc).split())})"
                                       f"{_damaged_advice(path)}") from exc

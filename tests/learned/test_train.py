@@ -402,6 +402,37 @@ def test_a_truncated_or_damaged_checkpoint_is_named_with_what_to_do(straight, si
     assert load_checkpoint(tmp_path / "no_crc.pt")["step"] == 6
 
 
+def test_a_damaged_compressed_checkpoint_is_named(tmp_path, capsys):
+    """A checkpoint zipped again with compression (torch.load reads those) whose compressed bytes are damaged: the
+    archive check's zlib.error escaped it (a traceback of cmax info, train and predict), not a CheckpointError."""
+    import io
+    import zipfile
+
+    from scripts.cli import main
+
+    buf = io.BytesIO()
+    torch.save({"weights": torch.arange(1000.0)}, buf)
+    stored = zipfile.ZipFile(io.BytesIO(buf.getvalue()))
+    out = io.BytesIO()
+    with zipfile.ZipFile(out, "w", zipfile.ZIP_DEFLATED) as z:
+        for info in stored.infolist():
+            z.writestr(info.filename, stored.read(info.filename))
+    data = bytearray(out.getvalue())
+    assert torch.load(io.BytesIO(bytes(data)), weights_only=True)["weights"][-1] == 999.0  # (torch reads it)
+    with zipfile.ZipFile(io.BytesIO(bytes(data))) as z:
+        info = z.getinfo(next(n for n in z.namelist() if n.endswith("data.pkl")))
+    start = info.header_offset + 30 + len(info.filename.encode()) + len(info.extra)
+    data[start] = 0x07  # the first deflate block's type: 3, which no block has ("invalid block type")
+    bad = tmp_path / "zipped.pt"
+    bad.write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match=r"zipped\.pt: the checkpoint is damaged: its member '.*data\.pkl' "
+                                              r"does not read back as written \(Error -3 while decompressing data"):
+        load_checkpoint(bad)
+    rc = main(["info", str(bad)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "Traceback" not in err and "the checkpoint is damaged" in err, err
+
+
 def test_a_checkpoint_without_the_config_prediction_reads_is_named(straight, sim_file, tmp_path):
     """A checkpoint of the right format whose config lacks 'crop' gave predict's KeyError: 'crop'."""
     from learned.predict import predict
