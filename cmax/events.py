@@ -268,15 +268,33 @@ def _convert_time(t, time_unit: str | None) -> np.ndarray:
     return seconds
 
 
+def _largest_magnitude(values) -> float | None:
+    """The largest ``|v|`` of the finite ``values`` (None where none is), from their minimum and maximum: a
+    whole file's times are read once more, not copied (a float64 copy, its absolute value and its finite part
+    tripled the reading's memory, and took 20 times its time on integers)."""
+    v = np.asarray(values)
+    if v.size == 0:
+        return None
+    if v.dtype.kind in "iu":
+        return max(abs(float(v.min())), abs(float(v.max())))
+    with warnings.catch_warnings():  # (numpy's "All-NaN slice encountered")
+        warnings.simplefilter("ignore", RuntimeWarning)
+        lo, hi = float(np.nanmin(v)), float(np.nanmax(v))  # (NaN ignored, and nothing copied)
+    if lo != lo:  # all NaN
+        return None
+    if abs(lo) == np.inf or abs(hi) == np.inf:  # (rare, refused elsewhere: the finite ones, the slow way)
+        finite = np.abs(v[np.isfinite(v)].astype(np.float64))
+        return float(finite.max()) if finite.size else None
+    return max(abs(lo), abs(hi))
+
+
 def _implausible(values, unit: str):
     """None, or where times ``values`` in ``unit`` reach beyond :data:`MAX_GUESSED_TIME_S` (NaN/inf ignored):
     (their largest magnitude in ``unit``, what that reaches, the coarsest finer unit they read plausibly in or
     None, what they reach in it)."""
-    raw = np.abs(np.asarray(values, dtype=np.float64))
-    raw = raw[np.isfinite(raw)]
-    if not raw.size or not float(raw.max()) * TIME_UNITS[unit] > MAX_GUESSED_TIME_S:
+    raw = _largest_magnitude(values)
+    if raw is None or not raw * TIME_UNITS[unit] > MAX_GUESSED_TIME_S:
         return None
-    raw = float(raw.max())
     latest = raw * TIME_UNITS[unit]
     years = latest / _YEAR_S
     reach = f"reach {latest:.3g} s, {f'{years:,.0f}' if years < 1e9 else f'{years:.3g}'} years after 1970"

@@ -95,6 +95,26 @@ def test_times_centuries_past_now_in_the_assumed_unit_are_refused(tmp_path):
     assert E.load_npz(DATA).t[0] == pytest.approx(1589163147.368868)  # the bundled recording, microseconds
 
 
+def test_the_unit_check_reads_the_times_without_copying_them():
+    """The check of the guessed unit made a float64 copy of the times, its absolute value and its finite part: the
+    reading's memory tripled (a 100M-event .npz: 2.4 GB more) and integer times took 20 times as long. Beyond the
+    float64 seconds themselves it now holds nothing of the file's size; the NaN and inf it skips as before."""
+    import tracemalloc
+
+    n = 2_000_000
+    for t in (1_589_163_147_368_868 + np.arange(n, dtype=np.int64), 1.5e9 + np.arange(n) * 1e-6):
+        tracemalloc.start()
+        try:
+            E._convert_time(t, None)
+            peak = tracemalloc.get_traced_memory()[1]
+        finally:
+            tracemalloc.stop()
+        assert peak < 1.25 * 8 * n, (t.dtype, peak)  # the float64 seconds (8 bytes each), and little more
+    with pytest.raises(EventsError, match=r"times up to 1\.7e\+15, read as s"):  # the finite ones, NaN and inf apart
+        E._convert_time(np.array([np.nan, -np.inf, 1.7e15, np.inf, 3.0]), None)
+    assert E._convert_time(np.array([np.nan, np.nan]), None).shape == (2,)
+
+
 def test_from_mvsec():
     x, y, t, p = _arrays(8)
     arr = np.stack([x, y, t, p.astype(float)], axis=1)
