@@ -296,18 +296,18 @@ def _finite_nonempty(pred: np.ndarray, gt: np.ndarray, what: str) -> None:
 _ROTATION_TOL = 1e-4
 
 
-def _check_rotations(name: str, R: np.ndarray) -> None:
+def _check_rotations(name: str, R: np.ndarray, tol: float = _ROTATION_TOL) -> None:
     """A :class:`MetricsError` naming ``name`` unless every (3, 3) of ``R`` is orthonormal with det +1 within
-    ``_ROTATION_TOL`` (a scaled or reflected matrix has no rotation angle)."""
+    ``tol`` (default ``_ROTATION_TOL``; a scaled or reflected matrix has no rotation angle)."""
     Rs = R.reshape(-1, 3, 3)
     off = np.abs(np.swapaxes(Rs, -1, -2) @ Rs - np.eye(3)).max(axis=(-2, -1))
     det = np.linalg.det(Rs)
-    bad = (off > _ROTATION_TOL) | (np.abs(det - 1.0) > _ROTATION_TOL)
+    bad = (off > tol) | (np.abs(det - 1.0) > tol)
     if np.any(bad):
         i = int(np.argmax(bad))
         where = f"[{i}]" if R.ndim == 3 else ""
         raise MetricsError(f"{name}: {int(bad.sum())} of {bad.size} matrices are not rotations (orthonormal with "
-                           f"det +1, within {_ROTATION_TOL:g}): {name}{where} has max |R^T R - I| = {off[i]:.3g}, "
+                           f"det +1, within {tol:g}): {name}{where} has max |R^T R - I| = {off[i]:.3g}, "
                            f"det = {det[i]:.6g}")
 
 

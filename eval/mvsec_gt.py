@@ -64,10 +64,18 @@ def _as_ts(name: str, ts, n: int) -> np.ndarray:
     return ts
 
 
+#: How far a GT pose's rotation part may be from orthonormal (max |R^T R - I|, |det - 1|). Looser than
+#: :func:`eval.metrics.arre_rad`'s 1e-4, which its inputs meet after the evaluation's slerp projects them: a
+#: pose interpolated elementwise half-way between two samples theta apart is off by sin^2(theta / 2), about
+#: theta^2 / 4: 2.5e-3 for samples 0.1 rad apart (turning at 2 rad/s, 20 Hz), and is still a rotation to score
+#: against. A matrix scaled by 1 % (0.02 off) or reflected is not.
+GT_ROTATION_TOL = 1e-2
+
+
 def _rigid_problem(name: str, pose: np.ndarray) -> str | None:
     """Why the finite poses of ``pose`` (P, 4, 4) are not all rigid transforms, or None: a last row other than
     [0, 0, 0, 1], or a rotation part that is not a rotation (orthonormal with det +1, within
-    :func:`eval.metrics.arre_rad`'s tolerance). A pose holding NaN/inf is left to the caller (the readers' "no GT
+    :data:`GT_ROTATION_TOL`). A pose holding NaN/inf is left to the caller (the readers' "no GT
     pose there"). A scaled or reflected matrix is no rotation: scipy's slerp projected a scaled one onto a
     rotation without a word, and raised a bare ValueError naming no file for a reflected one; another last row
     was a bare MetricsError of the pose interpolation."""
@@ -80,7 +88,7 @@ def _rigid_problem(name: str, pose: np.ndarray) -> str | None:
         return (f"{name}: the last row of {int(row.sum())} of {row.size} poses is not [0, 0, 0, 1]: {name}[{i}] has "
                 f"{pose[i, 3].tolist()}")
     try:
-        _check_rotations(name, np.where(finite[:, None, None], pose[:, :3, :3], np.eye(3)))
+        _check_rotations(name, np.where(finite[:, None, None], pose[:, :3, :3], np.eye(3)), GT_ROTATION_TOL)
     except MetricsError as exc:
         return f"{exc} (the poses' rotation parts)"
     return None

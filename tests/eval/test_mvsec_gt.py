@@ -157,6 +157,21 @@ def test_reader_refuses_a_pose_whose_rotation_is_none(tmp_path, rotation, measur
         gt.poses()
 
 
+def test_reader_keeps_a_pose_interpolated_elementwise(tmp_path):
+    """A GT pose interpolated elementwise half-way between two samples 0.1 rad apart is 2.5e-3 from orthonormal
+    (sin^2(0.05)): still a rotation to score against (GT_ROTATION_TOL, 1e-2), not refused as a broken file."""
+    from scipy.spatial.transform import Rotation
+
+    d = sample(np.random.default_rng(7))
+    a, b = np.eye(3), Rotation.from_rotvec([0.0, 0.1, 0.0]).as_matrix()
+    half = 0.5 * (a + b)
+    assert np.abs(half.T @ half - np.eye(3)).max() == pytest.approx(np.sin(0.05) ** 2)
+    d["pose"][1, :3, :3] = half
+    path = write_mvsec_gt(tmp_path / "h_gt.hdf5", **d)
+    with MvsecGT(path) as gt:
+        np.testing.assert_array_equal(gt.poses()[1, :3, :3], half)
+
+
 def test_reader_refuses_a_pose_whose_last_row_is_not_0001(tmp_path):
     """A finite GT pose whose last row is not [0, 0, 0, 1]: an error naming the file, the key and the pose (the
     evaluation, cmax trajectory and cmax baseline stopped on a bare MetricsError "poses: last row must be ...")."""
