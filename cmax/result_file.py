@@ -352,7 +352,16 @@ def _version_problem(path: Path, f: h5py.File) -> str | None:
     docstring; a file of another kind is left to the missing keys' message, which says what it is)."""
     if "format_version" not in f.attrs or hdf5_kind(f) not in (None, "cmax:" + FORMAT_NAME):
         return None
-    value = f.attrs["format_version"]
+    return format_version_problem(path, f.attrs["format_version"], FORMAT_VERSION, key="attribute format_version")
+
+
+def format_version_problem(path, value, current: int, *, key: str = "format_version",
+                           reader: str = "this cmax reads", newer: str = "the file was written by a newer cmax",
+                           action: str = "read it with the cmax that wrote it, or a later one") -> str | None:
+    """Why a file (``path``) whose ``key`` holds ``value`` cannot be read by a reader of versions up to
+    ``current``, or None: the one rule of cmax's versioned outputs (result files, ``metrics.json``). A version
+    is a positive integer (a numpy scalar, a one-element array or an integral float are taken as one); a
+    newer one is refused; ``reader``, ``newer`` and ``action`` word the message."""
     if isinstance(value, np.ndarray) and value.shape in ((), (1,)):
         value = value.reshape(()).item()
     elif isinstance(value, np.generic):
@@ -360,11 +369,11 @@ def _version_problem(path: Path, f: h5py.File) -> str | None:
     if isinstance(value, float) and value.is_integer():
         value = int(value)
     if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        return (f"{path}: attribute format_version is {value!r}, not a format version (a positive integer; this cmax "
-                f"reads format_version {FORMAT_VERSION})")
-    if value > FORMAT_VERSION:
-        return (f"{path}: format_version {value}: the file was written by a newer cmax, and this cmax reads "
-                f"format_version {FORMAT_VERSION} (at most); read it with the cmax that wrote it, or a later one")
+        return (f"{path}: {key} is {value!r}, not a format version (a positive integer; {reader} format_version "
+                f"{current})")
+    if value > current:
+        return (f"{path}: format_version {value}: {newer}, and {reader} format_version {current} (at most); "
+                f"{action}")
     return None
 
 

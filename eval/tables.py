@@ -324,6 +324,7 @@ def check_metrics_format(path, data: dict, *, reader: str = "these tables read",
     found by the recursive search) or its ``format_version`` is newer than the one ``reader`` reads (or is no
     positive integer). A file without them (written by hand) is read as the current version. ``reader``,
     ``verb`` and ``hint`` word the message for another command than cmax tables (``cmax info`` uses it)."""
+    from cmax.result_file import format_version_problem
     from eval.evaluate import METRICS_FORMAT, METRICS_VERSION
 
     fmt = data.get("format")
@@ -331,13 +332,11 @@ def check_metrics_format(path, data: dict, *, reader: str = "these tables read",
         raise TableError(f"{path}: format {fmt!r} is not a cmax evaluation's ({METRICS_FORMAT!r}){hint}")
     if "format_version" not in data:
         return
-    version = data["format_version"]
-    if isinstance(version, bool) or not isinstance(version, int) or version < 1:
-        raise TableError(f"{path}: format_version is {version!r}, not a format version (a positive integer; {reader} "
-                         f"format_version {METRICS_VERSION})")
-    if version > METRICS_VERSION:
-        raise TableError(f"{path}: format_version {version}: written by a newer cmax evaluate, and {reader} "
-                         f"format_version {METRICS_VERSION} (at most); {verb} it with that cmax, or a later one")
+    problem = format_version_problem(path, data["format_version"], METRICS_VERSION, reader=reader,
+                                     newer="written by a newer cmax evaluate",
+                                     action=f"{verb} it with that cmax, or a later one")
+    if problem:
+        raise TableError(problem)
 
 
 def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Results:

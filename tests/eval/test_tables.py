@@ -160,6 +160,10 @@ def test_another_format_or_a_newer_format_version_is_refused(tmp_path):
           format_version=METRICS_VERSION)
     write(tmp_path / "b", **flow_entry("indoor_flying2", 1, 0.6, 0.1))
     assert len(load_results([tmp_path / "a", tmp_path / "b"]).flow[0].results) == 2
+    # an integral float is the version it holds, as in a result file's attribute (cmax.result_file's one rule)
+    write(tmp_path / "a", **flow_entry("indoor_flying1", 1, 0.6, 0.1), format=METRICS_FORMAT,
+          format_version=float(METRICS_VERSION))
+    assert len(load_results([tmp_path / "a", tmp_path / "b"]).flow[0].results) == 2
     for version, message in ((METRICS_VERSION + 1, rf"format_version {METRICS_VERSION + 1}: written by a newer cmax "
                                                    rf"evaluate, and these tables read format_version "
                                                    rf"{METRICS_VERSION} \(at most\)"),
