@@ -614,9 +614,9 @@ class TimestampLoss:
 
     def _check_linear_field(self, x, y, tau, pol, iu, wu, iv, wv, k: int, v_offset: int) -> int:
         """:meth:`_check` for :meth:`linear_field`, and the index and weight arrays' shapes (indices of N
-        rows or of one, weights of N) and range: ``iu`` in [0, K), ``iv + v_offset`` in [0, K). The range is checked
-        once per pair of index arrays and K (a solver passes the same ones at every evaluation; as with
-        ``pol``, do not change them in place)."""
+        rows or of one, the same for ``iu`` and ``iv``; weights of N) and range: ``iu`` in [0, K),
+        ``iv + v_offset`` in [0, K). The range is checked once per pair of index arrays and K (a solver passes
+        the same ones at every evaluation; as with ``pol``, do not change them in place)."""
         n = self._check(x, y, tau, pol, x, x)
         for name, idx, wts in (("u", iu, wu), ("v", iv, wv)):
             if not (getattr(idx, "ndim", 0) == 2 and idx.shape[0] in (n, 1)
@@ -625,6 +625,9 @@ class TimestampLoss:
                                  f"got {getattr(idx, 'shape', None)}, {getattr(wts, 'shape', None)}")
             if idx.dtype != np.int64 or wts.dtype != np.float64:
                 raise TypeError(f"i{name} must be int64 and w{name} float64, got {idx.dtype}, {wts.dtype}")
+        if iu.shape[0] != iv.shape[0]:  # the kernel reads both by the event's row unless both have one
+            raise ValueError(f"iu and iv must both have one row per event or both one row for every event, got "
+                             f"{iu.shape[0]} and {iv.shape[0]} rows (N = {n})")
         if not any(c[0] is iu and c[1] is iv and c[2:] == (k, v_offset) for c in self._idx_checked):
             for name, idx, off in (("iu", iu, 0), ("iv + v_offset", iv, v_offset)):
                 if idx.size and (idx.min() + off < 0 or idx.max() + off >= k):

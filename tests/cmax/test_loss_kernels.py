@@ -449,6 +449,11 @@ def test_linear_field_refuses_what_would_take_its_kernel_out_of_its_buffers():
             ((x, y, tau, pol, idx.astype(np.int32), w, idx, w, theta), "iu must be int64")):
         with pytest.raises((ValueError, TypeError), match=message):
             loss.linear_field(*args)
+    # one row of indices for u and one per event for v (or the reverse): the kernel read the one row's array
+    # by every event's row, far past its end (a segfault)
+    for iu, iv in ((idx[:1], idx), (idx, idx[:1])):
+        with pytest.raises(ValueError, match=r"iu and iv must both have one row per event or both one row"):
+            loss.linear_field(x, y, tau, pol, iu, w, iv, w, theta)
     with pytest.raises(ValueError, match=r"iv \+ v_offset must index theta's 4 entries, got \[2, 5\]"):
         loss.linear_field(x, y, tau, pol, idx, w, idx, w, theta, v_offset=2)
     # the checks leave a good call as it was
