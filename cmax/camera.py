@@ -14,7 +14,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .events import EventsError, _sensor_size
+
 __all__ = ["CameraError", "PinholeCamera"]
+
+
+def _size(sensor_size) -> tuple[int, int] | None:
+    """``(H, W)`` as two ints of two positive whole numbers, else None."""
+    try:
+        return _sensor_size(sensor_size)
+    except EventsError:
+        return None
 
 
 class CameraError(ValueError):
@@ -38,13 +48,16 @@ class PinholeCamera:
     baseline_m: float = 0.0
 
     def __post_init__(self) -> None:
-        vals = (self.fx, self.fy, self.cx, self.cy, self.baseline_m)
-        if not all(np.isfinite(v) for v in vals) or self.fx <= 0 or self.fy <= 0:
+        try:
+            vals = tuple(float(v) for v in (self.fx, self.fy, self.cx, self.cy, self.baseline_m))
+        except (TypeError, ValueError):
+            vals = None
+        if vals is None or not all(np.isfinite(v) for v in vals) or vals[0] <= 0 or vals[1] <= 0:
             raise CameraError(f"intrinsics must be finite with fx, fy > 0, got fx={self.fx}, fy={self.fy}, "
                               f"cx={self.cx}, cy={self.cy}")
-        size = tuple(int(s) for s in self.sensor_size)
-        if len(size) != 2 or min(size) < 1:
-            raise CameraError(f"sensor_size must be (H, W) positive, got {self.sensor_size}")
+        size = _size(self.sensor_size)
+        if size is None:  # (a float such as 260.7 was truncated, a third entry ignored)
+            raise CameraError(f"sensor_size must be (H, W) positive: two whole numbers, got {self.sensor_size!r}")
         object.__setattr__(self, "sensor_size", size)
         for name in ("fx", "fy", "cx", "cy", "baseline_m"):
             object.__setattr__(self, name, float(getattr(self, name)))
@@ -68,7 +81,13 @@ class PinholeCamera:
 
     def check_sensor_size(self, sensor_size) -> None:
         """Raise :class:`CameraError` unless ``sensor_size`` (H, W) is this camera's resolution."""
-        if sensor_size is not None and tuple(int(s) for s in sensor_size) != self.sensor_size:
+        if sensor_size is None:
+            return
+        size = _size(sensor_size)
+        if size is None:
+            raise CameraError(f"the events' sensor_size must be (H, W), two positive whole numbers, "
+                              f"got {sensor_size!r}")
+        if size != self.sensor_size:
             raise CameraError(f"the calibration is for a {self.sensor_size[0]}x{self.sensor_size[1]} (H x W) "
                               f"sensor, the events are {sensor_size[0]}x{sensor_size[1]}: wrong calibration")
 
