@@ -46,7 +46,7 @@ import numpy as np
 from numba import njit
 
 from . import _numba_setup  # noqa: F401  (threading layer before any kernel compiles)
-from .events import _sensor_size
+from .events import EventsError, _sensor_size
 
 __all__ = [
     "NORMALIZE_MODES",
@@ -424,6 +424,14 @@ def _sample_kernel(image, xw, yw, channel, height, width):
     return out
 
 
+def _image_shape(shape) -> tuple[int, int] | None:
+    """``(height, width)`` as two ints of an image size given as two positive whole numbers, else None."""
+    try:
+        return _sensor_size(shape)
+    except EventsError:
+        return None
+
+
 def _f64(a, name, n=None, finite=False):
     arr = np.ascontiguousarray(a, dtype=np.float64)
     if arr.ndim != 1:
@@ -570,9 +578,10 @@ class TimestampLoss:
 
     def __init__(self, shape: tuple[int, int], tau_refs=(0.0, 1.0), eps: float = 1e-9,
                  normalize: bool | str = True) -> None:
-        self.height, self.width = int(shape[0]), int(shape[1])
-        if self.height < 1 or self.width < 1:
-            raise ValueError(f"image shape must be positive, got {shape}")
+        size = _image_shape(shape)
+        if size is None:  # (a float such as 6.7 was truncated, a third entry ignored)
+            raise ValueError(f"image shape must be positive: two whole numbers (height, width), got {shape!r}")
+        self.height, self.width = size
         self.tau_refs = np.ascontiguousarray(tau_refs, dtype=np.float64).ravel()
         if self.tau_refs.size == 0:
             raise ValueError("at least one reference time is needed")

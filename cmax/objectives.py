@@ -28,7 +28,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 from numba import njit
 
-from .loss_kernels import splat, splat_vjp, warp
+from .loss_kernels import _image_shape, splat, splat_vjp, warp
 
 __all__ = [
     "gaussian_iwe",
@@ -130,11 +130,12 @@ def gaussian_iwe(x, y, shape: tuple[int, int], sigma: float = 1.0, weight=None) 
     pixel; weight outside the image is dropped). ``weight``: (N,) per-point weights (default 1)."""
     x = np.ascontiguousarray(x, dtype=np.float64)
     y = np.ascontiguousarray(y, dtype=np.float64)
-    h, w = int(shape[0]), int(shape[1])
     if x.ndim != 1 or y.shape != x.shape:
         raise ValueError(f"x and y must be 1-D arrays of one length, got shapes {x.shape} and {y.shape}")
-    if h < 1 or w < 1:
-        raise ValueError(f"shape must be positive, got {shape}")
+    size = _image_shape(shape)
+    if size is None:  # (a float such as 6.7 was truncated, a third entry ignored)
+        raise ValueError(f"shape must be positive: two whole numbers (height, width), got {shape!r}")
+    h, w = size
     if not (np.isfinite(sigma) and 1e-3 <= sigma <= max(h, w)):
         raise ValueError(f"sigma must be a number of pixels in [0.001, {max(h, w)}] (the image's larger side), "
                          f"got {sigma}")

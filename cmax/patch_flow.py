@@ -61,7 +61,7 @@ from threadpoolctl import ThreadpoolController
 
 from ._config import check_field_types
 from .events import Events, check_window, distinct_pixels
-from .loss_kernels import TimestampLoss, splat
+from .loss_kernels import TimestampLoss, _image_shape, splat
 from .patch_model import MODELS, PatchGrid, PatchSampler
 from .patch_scores import constant_patch_scores, patch_scores
 from .smoothness import charbonnier_smoothness
@@ -330,9 +330,10 @@ class PatchFlowSolver:
     """Reusable solver for one sensor size (keeps the loss workspaces between windows)."""
 
     def __init__(self, sensor_size: tuple[int, int], config: PatchFlowConfig = PatchFlowConfig()) -> None:
-        self.shape = (int(sensor_size[0]), int(sensor_size[1]))
-        if self.shape[0] < 1 or self.shape[1] < 1:
-            raise ValueError(f"sensor size must be positive, got {sensor_size}")
+        size = _image_shape(sensor_size)
+        if size is None:  # (a float such as 60.7 was truncated, a third entry ignored)
+            raise ValueError(f"sensor size must be positive: two whole numbers (height, width), got {sensor_size!r}")
+        self.shape = size
         self.config = config
         self._losses: dict[tuple[int, int], TimestampLoss] = {}
 

@@ -252,6 +252,12 @@ def test_timestamp_loss_bad_input():
         timestamp_loss(x, y, tau[:4], pol, u, v, (H, W))
     with pytest.raises(ValueError, match="image shape must be positive"):
         timestamp_loss(x, y, tau, pol, u, v, (0, W))
+    # a fractional size was truncated (6.7 rows: a 6-row image) and a third entry ignored
+    for shape in ((H + 0.7, W), (H, W, 3), (float("nan"), W), ("a", W), None):
+        with pytest.raises(ValueError, match="image shape must be positive: two whole numbers"):
+            timestamp_loss(x, y, tau, pol, u, v, shape)
+    assert timestamp_loss(x, y, tau, pol, u, v, (float(H), np.int64(W)))[0] == timestamp_loss(x, y, tau, pol, u, v,
+                                                                                              (H, W))[0]
     with pytest.raises(ValueError, match="at least one reference"):
         timestamp_loss(x, y, tau, pol, u, v, (H, W), tau_refs=())
     for eps in (-1.0, np.inf):

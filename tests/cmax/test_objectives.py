@@ -185,6 +185,11 @@ def test_gaussian_iwe_bad_input():
             gaussian_iwe(np.zeros(2), np.zeros(2), (4, 4), sigma=sigma)
     with pytest.raises(ValueError, match="weight must be finite"):
         gaussian_iwe(np.zeros(2), np.zeros(2), (4, 4), weight=np.array([1.0, np.nan]))
+    # a fractional size was truncated (4.7 rows: a 4-row image), a third entry ignored, NaN a bare int() error
+    for shape in ((4.7, 4), (4, 4, 3), (float("nan"), 4), (0, 4)):
+        with pytest.raises(ValueError, match="shape must be positive: two whole numbers"):
+            gaussian_iwe(np.zeros(2), np.zeros(2), shape)
+    assert gaussian_iwe(np.zeros(2), np.zeros(2), (4.0, np.int32(5))).shape == (4, 5)
 
 
 def test_timestamp_images_bad_shape_and_eps():

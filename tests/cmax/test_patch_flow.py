@@ -521,3 +521,11 @@ def test_patch_index_takes_points_beyond_the_grid_to_the_nearest_patch():
     naive = [next(i * 4 + j for i in range(3) for j in range(4)
                   if 16 * i <= b < 16 * (i + 1) and 16 * j <= a < 16 * (j + 1)) for a, b in zip(px, py, strict=True)]
     np.testing.assert_array_equal(grid.patch_index(px, py), naive)
+
+
+def test_a_sensor_size_that_is_not_two_whole_numbers_is_refused():
+    """(60.7, 80) was truncated to a 60 x 80 solver (and a third entry ignored)."""
+    for size in ((60.7, 80), (60, 80, 3), (0, 80), (float("nan"), 80)):
+        with pytest.raises(ValueError, match="sensor size must be positive: two whole numbers"):
+            PatchFlowSolver(size)
+    assert PatchFlowSolver((60.0, np.int64(80))).shape == (60, 80)
