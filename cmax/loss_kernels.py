@@ -606,10 +606,15 @@ class TimestampLoss:
         every array (and ``out``) and channel indices in {0, 1}. The channel check is made once per ``pol``
         array object (a solver passes the same one at every evaluation; the last few are remembered; do not
         change them in place)."""
+        if not (isinstance(x, np.ndarray) and x.ndim == 1):  # (a 2-D x passed the length check below)
+            raise ValueError(f"x must be a 1-D numpy array, got {type(x).__name__} of shape {np.shape(x)}")
         n = x.shape[0]
-        if not all(getattr(a, "ndim", 0) == 1 and a.shape[0] == n for a in (y, tau, pol, u, v)):
+        if not all(isinstance(a, np.ndarray) and a.ndim == 1 and a.shape[0] == n for a in (y, tau, pol, u, v)):
             raise ValueError(f"x, y, tau, pol, u, v must be 1-D arrays of one length ({n} for x), got "
                              + ", ".join(str(getattr(a, "shape", None)) for a in (y, tau, pol, u, v)))
+        if not all(a.dtype.kind in "fiu" for a in (x, y, tau, u, v)):  # (a complex or object one: a numba TypingError)
+            raise TypeError("x, y, tau, u, v must be real numbers (float64), got dtypes "
+                            + ", ".join(str(a.dtype) for a in (x, y, tau, u, v)))
         if out is not None and not all(isinstance(a, np.ndarray) and a.shape == (n,) and a.dtype == np.float64
                                        and a.flags.c_contiguous and a.flags.writeable for a in out):
             raise ValueError(f"out must be two writable, contiguous float64 ({n},) arrays")

@@ -469,6 +469,28 @@ def test_linear_field_refuses_what_would_take_its_kernel_out_of_its_buffers():
         loss(x, y, tau, pol, np.zeros(n), np.zeros(n), out=(np.zeros(n, np.int64), np.zeros(n, np.int64)))
 
 
+def test_the_loss_object_refuses_arrays_its_kernel_cannot_type():
+    """TimestampLoss's own call checked the lengths of y .. v against x but not x itself: a 2-D x, a complex
+    array or a list reached numba and failed there (a TypingError, an AttributeError)."""
+    rng = np.random.default_rng(5)
+    n = 20
+    x, y, tau = rng.uniform(0, 7, n), rng.uniform(0, 5, n), np.sort(rng.random(n))
+    pol, zero = rng.integers(0, 2, n).astype(np.int64), np.zeros(n)
+    loss = TimestampLoss((6, 8))
+    ok = loss(x, y, tau, pol, zero, zero, grad=False)
+    for bad_x in (np.stack([x, x], axis=1), list(x)):
+        with pytest.raises(ValueError, match="x must be a 1-D numpy array"):
+            loss(bad_x, y, tau, pol, zero, zero, grad=False)
+        with pytest.raises(ValueError, match="x must be a 1-D numpy array"):
+            loss.zero_flow(bad_x, y, tau, pol)
+    with pytest.raises(ValueError, match="1-D arrays of one length"):
+        loss(x, list(y), tau, pol, zero, zero)
+    for args in ((x.astype(complex), y, tau, pol, zero, zero), (x, y, tau, pol, zero, zero.astype(object))):
+        with pytest.raises(TypeError, match="x, y, tau, u, v must be real numbers"):
+            loss(*args)
+    assert loss(x, y, tau, pol, zero, zero, grad=False) == ok
+
+
 @pytest.mark.parametrize("normalize", ["none", "touched", "soft"])
 @pytest.mark.parametrize("refs", [(0.0, 1.0), (0.0, 0.5, 1.0), (0.3,)])
 def test_zero_flow_is_the_call_at_zero_flow_bit_for_bit(normalize, refs):
