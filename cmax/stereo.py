@@ -115,7 +115,7 @@ from scipy.optimize import minimize
 
 from .camera import CameraError, PinholeCamera
 from .egomotion import EgomotionConfig, EgomotionResult, EgomotionSolver
-from .events import Events
+from .events import Events, EventsError, check_window
 from .loss_kernels import sample, splat
 from .motion_models import rotation_basis, translation_basis
 from .patch_flow import _blas_controller
@@ -430,6 +430,8 @@ class StereoEgomotionSolver:
         ref = float(t0_s) if reference_t0_s is None else float(reference_t0_s)
         if not float(t0_s) <= ref <= float(t1_s):
             raise ValueError(f"reference_t0_s {reference_t0_s!r} is outside the window [{t0_s!r}, {t1_s!r}]")
+        if right_events is not None:  # (before the monocular solve: the matching would take them as given)
+            self._check_right_window(right_events, t0_s, t1_s)
         # a window the stereo step flags keeps its monocular depth apart from the file's metric one
         warm = {} if previous is None else {"previous": previous}  # (a monocular solver without a warm start)
         mono = replace(self.mono.solve(events, t0_s, t1_s, **warm), relative_depth_key="relative_inverse_depth")
@@ -448,6 +450,17 @@ class StereoEgomotionSolver:
         if self.depth_method == "matching":
             return self._matching(mono, events, right, float(t0_s), duration, flow, start, tau_ref)
         return self._scale(mono, events, right, float(t0_s), duration, flow, start)
+
+    def _check_right_window(self, right: Events, t0_s: float, t1_s: float) -> None:
+        """:func:`cmax.events.check_window` of a caller's right window on the right camera: an Events, of its
+        sensor size, with times inside ``[t0_s, t1_s)``; the EventsError names ``right_events``."""
+        if not isinstance(right, Events):
+            raise TypeError(f"right_events must be a cmax.events.Events, got {type(right).__name__}")
+        self.right.check_sensor_size(right.sensor_size)
+        try:
+            check_window(right, t0_s, t1_s, self.right.sensor_size)
+        except EventsError as exc:
+            raise EventsError(f"right_events: {exc}") from None
 
     def _image(self, xw, yw, pol) -> np.ndarray:
         img = splat(xw, yw, self.left.sensor_size, pol, num_channels=2)

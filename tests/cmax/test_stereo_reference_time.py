@@ -69,3 +69,24 @@ def test_solve_passes_the_reference_time_and_checks_it():
     assert StereoEgomotionSolver.takes_reference_time
     with pytest.raises(ValueError, match="reference_t0_s"):
         solver.solve(left, 0.0, 1.0, reference_t0_s=1.5)
+
+
+def test_right_events_outside_the_window_are_refused_before_the_solve():
+    """A caller's right_events were used as given: the whole right recording passed for the window [0, 1)
+    was matched and scored with times far outside it (the refinement alone, after the monocular solve
+    and the matching, refused them; without it, or with the "scale" method, nothing did)."""
+    from cmax.events import EventsError
+
+    left, right = _moving_edge(n=200, steps=2)
+    later = from_arrays(right.x, right.y, right.t + 5.0, right.p, SHAPE)
+    for method in ("matching", "scale"):
+        solver = StereoEgomotionSolver(CAM, RIGHT, None, depth_method=method, refine_motion=False)
+
+        def no_solve(*args, **kwargs):
+            raise AssertionError("the monocular solve ran")
+
+        solver.mono.solve = no_solve
+        with pytest.raises(EventsError, match=r"right_events: the events span \[5.25, 5.75\] s, outside the window"):
+            solver.solve(left, 0.0, 1.0, right_events=later)
+        with pytest.raises(TypeError, match="right_events must be a cmax.events.Events"):
+            solver.solve(left, 0.0, 1.0, right_events=np.zeros((4, 4)))
