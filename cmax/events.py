@@ -254,6 +254,13 @@ def _convert_time(t, time_unit: str | None) -> np.ndarray:
     if not np.issubdtype(t.dtype, np.number) or np.issubdtype(t.dtype, np.complexfloating):
         raise EventsError(f"time has a non-numeric dtype {t.dtype}" + (" (complex: a time is a real number)"
                                                                        if t.dtype.kind == "c" else ""))
+    if t.dtype.kind == "m":  # timedelta64: numpy counts it an integer, but its values are in its own unit
+        if time_unit is not None:
+            raise EventsError(f"time is {t.dtype}, which carries its own unit: leave time_unit None (got "
+                              f"{time_unit!r})")
+        if np.datetime_data(t.dtype)[0] in ("generic", "Y", "M"):  # (no unit, or one of no fixed length)
+            raise EventsError(f"time is {t.dtype}: a timedelta64 needs a unit of fixed length (s, ms, us, ns, ...)")
+        return t / np.timedelta64(1, "s")  # (NaT: NaN, refused as such by Events)
     guessed = time_unit is None
     if guessed:
         time_unit = "us" if np.issubdtype(t.dtype, np.integer) else "s"
@@ -339,7 +346,7 @@ def from_arrays(x, y, t, p, sensor_size: tuple[int, int] | None = None, *,
     Args:
         x, y: pixel coordinates (any real dtype).
         t: timestamps; integer arrays are taken as microseconds, floating ones as seconds, unless
-            ``time_unit`` ("s", "ms", "us", "ns") says otherwise.
+            ``time_unit`` ("s", "ms", "us", "ns") says otherwise; timedelta64 ones in their own unit.
         p: polarity as bool, {0, 1} or {-1, +1}.
         sensor_size: (height, width), checked against the coordinates when given.
     """

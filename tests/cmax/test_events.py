@@ -65,6 +65,23 @@ def test_from_arrays_time_units():
         E.from_arrays([0], [0], [1], [1], time_unit="minutes")
 
 
+def test_timedelta_times_are_read_in_their_own_unit():
+    """numpy counts timedelta64 an integer dtype: its values were taken as microseconds whatever its unit
+    (10 ms became 10 us; a structured array's t in nanoseconds, 1000x too late)."""
+    ev = E.from_arrays([0, 1], [0, 0], np.array([10, 20], "timedelta64[ms]"), [1, 1])
+    np.testing.assert_allclose(ev.t, [0.010, 0.020], rtol=1e-15)
+    a = np.zeros(2, dtype=[("x", "u2"), ("y", "u2"), ("t", "m8[ns]"), ("p", "u1")])
+    a["t"] = [1000, 2500]
+    np.testing.assert_allclose(E.from_structured(a).t, [1e-6, 2.5e-6], rtol=1e-15)
+    with pytest.raises(EventsError, match="carries its own unit"):
+        E.from_arrays([0], [0], np.array([1], "timedelta64[us]"), [1], time_unit="ms")
+    for dtype in ("timedelta64", "timedelta64[M]"):
+        with pytest.raises(EventsError, match="needs a unit of fixed length"):
+            E.from_arrays([0], [0], np.array([1], dtype), [1])
+    with pytest.raises(EventsError, match="NaN/inf"):
+        E.from_arrays([0, 1], [0, 0], np.array([1, "NaT"], "timedelta64[us]"), [1, 1])
+
+
 def test_times_centuries_past_now_in_the_assumed_unit_are_refused(tmp_path):
     """Integer epoch nanoseconds were read as microseconds (50,000 years after 1970, no error); times that
     the unit assumed for their dtype puts beyond MAX_GUESSED_TIME_S are refused, naming the unit they fit;
