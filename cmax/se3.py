@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["pose_to_twist", "rotation_log", "twist_to_pose"]
+__all__ = ["ROTATION_TOL", "pose_to_twist", "rotation_log", "twist_to_pose"]
 
 
 def _hat(phi: np.ndarray) -> np.ndarray:
@@ -56,6 +56,28 @@ def _checked(name: str, value, dt: float, positive: bool) -> np.ndarray:
     return arr
 
 
+#: How far ``R^T R`` of a matrix taken as a rotation may be from the identity (any entry): a float32-stored
+#: rotation is about 1e-7 off; a scaled or sheared matrix, refused, would be read as some other rotation.
+ROTATION_TOL = 1e-5
+
+
+def _check_rotation(name: str, m: np.ndarray) -> None:
+    """ValueError naming ``name`` unless ``m`` (..., 3, 3) holds finite rotation matrices (orthonormal within
+    :data:`ROTATION_TOL`, determinant > 0)."""
+    if m.shape[-2:] != (3, 3):
+        raise ValueError(f"{name} must have shape (..., 3, 3), got {m.shape}")
+    if not np.all(np.isfinite(m)):
+        raise ValueError(f"{name} holds NaN/inf")
+    off = np.abs(np.einsum("...ji,...jk->...ik", m, m) - np.eye(3))
+    det = np.linalg.det(m) if m.size else np.ones(m.shape[:-2])
+    bad = (off.max(axis=(-2, -1)) > ROTATION_TOL) | ~(det > 0)
+    if np.any(bad):
+        first = tuple(int(i) for i in np.unravel_index(int(np.argmax(bad)), bad.shape)) if bad.ndim else ()
+        raise ValueError(f"{name} must hold rotation matrices (R^T R = I within {ROTATION_TOL:g}, det R = +1); "
+                         f"{name}{list(first) if first else ''} has R^T R off by {float(off[first].max()):.3g} and "
+                         f"det {float(det[first]):.6g}")
+
+
 def twist_to_pose(w, v, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """``(R (..., 3, 3), t (..., 3))``: the pose after ``dt`` seconds (>= 0; 0 gives the identity), in the
     start's camera frame, of a camera moving at the constant body velocities ``w`` (rad/s) and ``v`` (..., 3
@@ -73,8 +95,9 @@ def twist_to_pose(w, v, dt: float) -> tuple[np.ndarray, np.ndarray]:
 
 def rotation_log(rot) -> np.ndarray:
     """Rotation vectors (..., 3) (axis times angle, rad) of rotation matrices (..., 3, 3): the SO(3) log
-    (angles below pi)."""
+    (angles below pi; a matrix that is not a rotation is a ValueError)."""
     m = np.asarray(rot, dtype=np.float64)
+    _check_rotation("rot", m)
     cos = np.clip((np.trace(m, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
     angle = np.arccos(cos)
     vee = 0.5 * np.stack([m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]], -1)
@@ -92,8 +115,7 @@ def pose_to_twist(rot, t, dt: float) -> tuple[np.ndarray, np.ndarray]:
     m = np.asarray(rot, dtype=np.float64)
     if m.shape[-2:] != (3, 3) or m.shape[:-2] != t.shape[:-1]:
         raise ValueError(f"rot must have shape {t.shape[:-1] + (3, 3)} (t's batch), got {m.shape}")
-    if not np.all(np.isfinite(m)):
-        raise ValueError("rot holds NaN/inf")
+    _check_rotation("rot", m)
     phi = rotation_log(m)
     k = _hat(phi)
     _, c1, c2 = _coefficients(phi)

@@ -86,3 +86,24 @@ def test_bad_input_is_named():
         pose_to_twist(np.eye(3), np.zeros((2, 3)), 0.1)
     with pytest.raises(ValueError, match="rot holds NaN/inf"):
         pose_to_twist(np.full((3, 3), np.inf), np.zeros(3), 0.1)
+
+
+def test_a_matrix_that_is_not_a_rotation_is_refused():
+    """rotation_log clipped the trace of any matrix into a cosine: 2 I gave the zero rotation, a reflection or a
+    scaled rotation some other one, and pose_to_twist passed them on as velocities."""
+    from cmax.se3 import rotation_log
+
+    R, t = twist_to_pose([0.3, -0.2, 0.5], [1.0, 0.0, 0.0], 0.1)
+    batch = np.stack([R, R])
+    for bad, where in ((2.0 * R, ""), (np.diag([1.0, 1.0, -1.0]), ""), (R + 1e-3, ""),
+                       (np.stack([R, 1.01 * R]), r"\[1\]")):
+        with pytest.raises(ValueError, match="rot must hold rotation matrices .* rot" + where + " has R"):
+            pose_to_twist(bad, np.zeros(bad.shape[:-1]), 0.1)
+        with pytest.raises(ValueError, match="rot must hold rotation matrices"):
+            rotation_log(bad)
+    with pytest.raises(ValueError, match=r"rot must have shape \(\.\.\., 3, 3\)"):
+        rotation_log(np.eye(2))
+    # a float32-stored rotation is one
+    w32, _ = pose_to_twist(R.astype(np.float32), t, 0.1)
+    np.testing.assert_allclose(w32, [0.3, -0.2, 0.5], atol=1e-5)
+    assert rotation_log(batch).shape == (2, 3) and rotation_log(np.zeros((0, 3, 3))).shape == (0, 3)
