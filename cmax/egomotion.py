@@ -58,7 +58,7 @@ from scipy.optimize import minimize
 
 from ._config import check_field_types
 from .camera import CameraError, PinholeCamera
-from .events import Events, check_window, distinct_pixels
+from .events import Events, check_events, check_window, distinct_pixels
 from .fused_bfgs import minimize_linear_field
 from .gyro import NO_GYRO
 from .motion_models import DenseRigidBasis, RigidField, RotationField, rotation_basis
@@ -317,6 +317,7 @@ class RotationSolver:
         return level, win.x[::stride], win.y[::stride]
 
     def _prepare(self, events: Events, t0_s: float, t1_s: float) -> _Window | str:
+        check_events(events)
         n = len(events)
         duration = float(t1_s) - float(t0_s)
         self.camera.check_sensor_size(events.sensor_size)

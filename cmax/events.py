@@ -26,6 +26,7 @@ __all__ = [
     "MAX_GUESSED_TIME_S",
     "MAX_WINDOWS",
     "TIME_UNITS",
+    "check_events",
     "check_window",
     "from_arrays",
     "from_mvsec",
@@ -145,11 +146,21 @@ class Events:
         return [(start + k * window_s, start + (k + 1) * window_s) for k in range(count)]
 
 
+def check_events(events, name: str = "events") -> None:
+    """TypeError naming ``name`` unless ``events`` is an :class:`Events` (a raw array, or another library's
+    event type, reached an attribute the solvers read: an AttributeError deep inside them)."""
+    if not isinstance(events, Events):
+        hint = " (convert it with cmax.events.from_structured, from_mvsec or from_arrays)" if isinstance(
+            events, np.ndarray) else ""
+        raise TypeError(f"{name} must be a cmax.events.Events, got {type(events).__name__}{hint}")
+
+
 def check_window(events: Events, t0_s: float, t1_s: float, sensor_size: tuple[int, int]) -> None:
     """What a solver needs of its window, beyond what :class:`Events` guarantees: finite bounds; events
     inside them (up to 5 % of the window's length either side: a boundary event of an index convention);
     and, for events without a sensor size, coordinates on the ``sensor_size`` (H, W) the solver works on.
-    Raises :class:`EventsError` naming the problem."""
+    Raises :class:`EventsError` naming the problem (TypeError for ``events`` that are no :class:`Events`)."""
+    check_events(events)
     t0, t1 = float(t0_s), float(t1_s)
     if not (np.isfinite(t0) and np.isfinite(t1)):
         raise EventsError(f"window bounds must be finite, got [{t0_s}, {t1_s}]")

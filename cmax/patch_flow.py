@@ -60,7 +60,7 @@ from scipy.optimize import minimize
 from threadpoolctl import ThreadpoolController
 
 from ._config import check_field_types
-from .events import Events, check_window, distinct_pixels
+from .events import Events, check_events, check_window, distinct_pixels
 from .loss_kernels import TimestampLoss, _image_shape, splat
 from .patch_model import MODELS, PatchGrid, PatchSampler
 from .patch_scores import constant_patch_scores, patch_scores
@@ -760,6 +760,7 @@ class PatchFlowSolver:
 
     def _solve(self, events: Events, t0_s: float, t1_s: float) -> FlowResult:
         start = time.perf_counter()
+        check_events(events)
         c = self.config
         h, w = self.shape
         final_grid = PatchGrid(self.shape, float(c.patch_size), c.model)

@@ -115,7 +115,7 @@ from scipy.optimize import minimize
 
 from .camera import CameraError, PinholeCamera
 from .egomotion import EgomotionConfig, EgomotionResult, EgomotionSolver
-from .events import Events, EventsError, check_window
+from .events import Events, EventsError, check_events, check_window
 from .loss_kernels import sample, splat
 from .motion_models import rotation_basis, translation_basis
 from .patch_flow import _blas_controller
@@ -454,8 +454,7 @@ class StereoEgomotionSolver:
     def _check_right_window(self, right: Events, t0_s: float, t1_s: float) -> None:
         """:func:`cmax.events.check_window` of a caller's right window on the right camera: an Events, of its
         sensor size, with times inside ``[t0_s, t1_s)``; the EventsError names ``right_events``."""
-        if not isinstance(right, Events):
-            raise TypeError(f"right_events must be a cmax.events.Events, got {type(right).__name__}")
+        check_events(right, "right_events")
         self.right.check_sensor_size(right.sensor_size)
         try:
             check_window(right, t0_s, t1_s, self.right.sensor_size)

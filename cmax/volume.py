@@ -14,7 +14,7 @@ import numpy as np
 from numba import njit, prange
 
 from . import _numba_setup
-from .events import Events, EventsError, _sensor_size
+from .events import Events, EventsError, _sensor_size, check_events
 
 __all__ = ["event_volume"]
 
@@ -153,6 +153,7 @@ def event_volume(events: Events, num_bins: int = 9, sensor_size: tuple[int, int]
     Raises:
         EventsError: zero-duration window with more than one event, bad sizes.
     """
+    check_events(events)
     if isinstance(num_bins, bool) or not isinstance(num_bins, (int, np.integer)) or num_bins < 2:
         raise EventsError(f"num_bins must be an integer >= 2, got {num_bins!r}")
     size = sensor_size if sensor_size is not None else events.sensor_size

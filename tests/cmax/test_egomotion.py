@@ -358,6 +358,10 @@ def test_bad_input():
     # a window that is not the events': an error, not an "ok" rotation from the wrong data
     with pytest.raises(EventsError, match="outside the window"):
         RotationSolver(CAM).solve(win.events, win.t0_s + 10.0, win.t1_s + 10.0)
+    # an (N, 4) array for the events: named, not an AttributeError ('no attribute sensor_size')
+    for solver in (RotationSolver(CAM), EgomotionSolver(CAM)):
+        with pytest.raises(TypeError, match="events must be a cmax.events.Events, got ndarray"):
+            solver.solve(np.zeros((5, 4)), win.t0_s, win.t1_s)
     with pytest.raises(EventsError, match="window bounds must be finite"):
         EgomotionSolver(CAM).solve(win.events, -np.inf, win.t1_s)
     with pytest.raises(TypeError, match="PinholeCamera"):

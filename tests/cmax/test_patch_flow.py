@@ -529,3 +529,9 @@ def test_a_sensor_size_that_is_not_two_whole_numbers_is_refused():
         with pytest.raises(ValueError, match="sensor size must be positive: two whole numbers"):
             PatchFlowSolver(size)
     assert PatchFlowSolver((60.0, np.int64(80))).shape == (60, 80)
+
+
+def test_events_that_are_not_events_are_named():
+    """An (N, 4) array passed as the window was an AttributeError ('no attribute sensor_size')."""
+    with pytest.raises(TypeError, match="events must be a cmax.events.Events, got ndarray"):
+        PatchFlowSolver((6, 8)).solve(np.zeros((5, 4)), 0.0, 1.0)

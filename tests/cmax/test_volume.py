@@ -184,3 +184,10 @@ def test_many_blocks_match_naive(integer):
         want = naive.event_volume(ev.x, ev.y, ev.t, ev.p, 5, H, W, split_polarity=split)
         np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-5)
     assert np.abs(event_volume(ev, 5, (H, W))).sum() > 100
+
+
+def test_events_that_are_not_events_are_named():
+    """A structured or (N, 4) array passed as events was an AttributeError ('no attribute sensor_size')."""
+    raw = np.zeros(3, dtype=[("x", "u2"), ("y", "u2"), ("t", "i8"), ("p", "i1")])
+    with pytest.raises(TypeError, match="events must be a cmax.events.Events, got ndarray .convert it with"):
+        event_volume(raw, 3, (H, W))
