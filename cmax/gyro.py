@@ -103,6 +103,8 @@ class GyroRotation:
         """The mean rate (3,) rad/s over ``[t0_s, t1_s]`` (camera clock; ``t1_s > t0_s``), None where the
         samples do not cover the window; at ``t1_s == t0_s`` the rate there."""
         a, b = float(t0_s) + self.time_shift_s, float(t1_s) + self.time_shift_s
+        if not (np.isfinite(a) and np.isfinite(b)):  # (NaN was reported as 'window end before its start')
+            raise GyroError(f"window bounds must be finite, got [{t0_s!r}, {t1_s!r}]")
         if not b >= a:
             raise GyroError(f"window end {t1_s!r} is before its start {t0_s!r}")
         if not self.covers(t0_s, t1_s):

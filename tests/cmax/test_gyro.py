@@ -76,6 +76,9 @@ def test_bad_samples_and_settings():
         GyroRotation(ok, ts, time_shift_s=float("nan"))
     with pytest.raises(GyroError, match="before its start"):
         GyroRotation(ok, ts)(0.5, 0.4)
+    for bounds in ((float("nan"), 0.4), (0.1, float("nan")), (0.1, float("inf"))):  # (NaN: 'before its start')
+        with pytest.raises(GyroError, match="window bounds must be finite"):
+            GyroRotation(ok, ts)(*bounds)
 
 
 def _box_scene():
