@@ -612,9 +612,10 @@ class TimestampLoss:
         if not all(isinstance(a, np.ndarray) and a.ndim == 1 and a.shape[0] == n for a in (y, tau, pol, u, v)):
             raise ValueError(f"x, y, tau, pol, u, v must be 1-D arrays of one length ({n} for x), got "
                              + ", ".join(str(getattr(a, "shape", None)) for a in (y, tau, pol, u, v)))
-        if not all(a.dtype.kind in "fiu" for a in (x, y, tau, u, v)):  # (a complex or object one: a numba TypingError)
-            raise TypeError("x, y, tau, u, v must be real numbers (float64), got dtypes "
-                            + ", ".join(str(a.dtype) for a in (x, y, tau, u, v)))
+        # (a complex, object, big-endian or float16 one: a numba TypingError or NotImplementedError)
+        if not all(a.dtype.kind in "fiu" and a.dtype.isnative and a.dtype != np.float16 for a in (x, y, tau, u, v)):
+            raise TypeError("x, y, tau, u, v must be real numbers in native byte order (float64), got dtypes "
+                            + ", ".join(a.dtype.str for a in (x, y, tau, u, v)))
         if out is not None and not all(isinstance(a, np.ndarray) and a.shape == (n,) and a.dtype == np.float64
                                        and a.flags.c_contiguous and a.flags.writeable for a in out):
             raise ValueError(f"out must be two writable, contiguous float64 ({n},) arrays")

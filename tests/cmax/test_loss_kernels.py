@@ -485,7 +485,8 @@ def test_the_loss_object_refuses_arrays_its_kernel_cannot_type():
             loss.zero_flow(bad_x, y, tau, pol)
     with pytest.raises(ValueError, match="1-D arrays of one length"):
         loss(x, list(y), tau, pol, zero, zero)
-    for args in ((x.astype(complex), y, tau, pol, zero, zero), (x, y, tau, pol, zero, zero.astype(object))):
+    for args in ((x.astype(complex), y, tau, pol, zero, zero), (x, y, tau, pol, zero, zero.astype(object)),
+                 (x.astype(">f8"), y, tau, pol, zero, zero), (x, y, tau.astype(np.float16), pol, zero, zero)):
         with pytest.raises(TypeError, match="x, y, tau, u, v must be real numbers"):
             loss(*args)
     assert loss(x, y, tau, pol, zero, zero, grad=False) == ok
