@@ -127,6 +127,7 @@ __all__ = [
     "check_resume",
     "distributed_rank_world",
     "export_checkpoint",
+    "export_under_lock",
     "init_distributed_from_env",
     "load_checkpoint",
     "model_from_checkpoint",
@@ -815,7 +816,8 @@ def run_lock(run_dir: str | os.PathLike) -> Iterator[Path | None]:
 
 
 def train(config: TrainConfig, data_files: str | os.PathLike | Sequence[str | os.PathLike],
-          run_dir: str | os.PathLike, resume: bool = False, progress: bool = True) -> dict:
+          run_dir: str | os.PathLike, resume: bool = False, progress: bool = True,
+          export: str | os.PathLike | None = None) -> dict:
     """Train (or with ``resume=True`` continue training) a flow network; see the module docstring.
 
     Args:
@@ -824,11 +826,15 @@ def train(config: TrainConfig, data_files: str | os.PathLike | Sequence[str | os
         resume: continue from ``run_dir/checkpoint.pt`` (its architecture and config must match
             ``config``, except ``steps``, ``checkpoint_every``, ``num_workers`` and ``device``).
         progress: a tqdm progress bar (the validation AEE after each checkpoint is printed either way).
+        export: also write a weights-only copy of the final checkpoint there (:func:`export_checkpoint`),
+            while the run folder is still locked: what is copied is the checkpoint this run wrote last, not one
+            another run replaced it with meanwhile.
 
     Returns:
         ``{"steps": total steps done, "start_step": step this call started at, "final_loss",
         "losses": [loss of each step run by this call], "validation": [{"step", "aee", "outlier_pct",
-        "n_windows"} of each validation run by this call], "checkpoint", "metrics", "seconds"}``.
+        "n_windows"} of each validation run by this call], "checkpoint", "metrics", "seconds"}`` (and
+        ``"export"``, its path, with ``export``).
 
     Raises:
         FileExistsError: ``run_dir`` already holds a checkpoint and ``resume`` is False.
@@ -858,7 +864,17 @@ def train(config: TrainConfig, data_files: str | os.PathLike | Sequence[str | os
         run_dir = run_dir / f"rank{rank}"
     check_device(config.device)
     with run_lock(run_dir):  # one trainer per run folder, from the resume check to the last checkpoint
-        return _train(config, data_files, run_dir, resume, progress, arch, rank, world)
+        summary = _train(config, data_files, run_dir, resume, progress, arch, rank, world)
+        return export_under_lock(summary, export, rank)
+
+
+def export_under_lock(summary: dict, export: str | os.PathLike | None, rank: int = 0) -> dict:
+    """``summary`` with ``"export"``: the weights-only copy of its checkpoint written to ``export``
+    (:func:`export_checkpoint`; process 0 only). Called while the trainer still holds the run folder's lock,
+    so that another run cannot replace the checkpoint between its last write and the copy."""
+    if export is not None and rank == 0:
+        summary["export"] = export_checkpoint(summary["checkpoint"], export)
+    return summary
 
 
 def _train(config: TrainConfig, data_files, run_dir: Path, resume: bool, progress: bool, arch: dict, rank: int,

@@ -105,6 +105,7 @@ from .train import (
     TrainConfig,
     check_device,
     check_resume,
+    export_under_lock,
     model_from_checkpoint,
     read_checkpoint,
     run_lock,
@@ -327,10 +328,12 @@ def _to_device(batch, device):
 
 
 def train_egodepth(config: EgoDepthConfig, data_files: str | os.PathLike | Sequence[str | os.PathLike],
-                   run_dir: str | os.PathLike, resume: bool = False, progress: bool = True) -> dict:
+                   run_dir: str | os.PathLike, resume: bool = False, progress: bool = True,
+                   export: str | os.PathLike | None = None) -> dict:
     """Train (or with ``resume=True`` continue training) the egomotion + depth network.
 
-    Args: as :func:`learned.train.train`; ``data_files`` hold both cameras (MVSEC layout).
+    Args: as :func:`learned.train.train` (``export`` too: the copy written under the run folder's lock);
+    ``data_files`` hold both cameras (MVSEC layout).
 
     Returns: the summary of :func:`learned.train.train` (``validation`` empty).
 
@@ -355,7 +358,7 @@ def train_egodepth(config: EgoDepthConfig, data_files: str | os.PathLike | Seque
     arch = config.architecture()
     check_device(config.device, type(config).__name__)
     with run_lock(run_dir):  # one trainer per run folder, from the resume check to the last checkpoint
-        return _train_egodepth(config, data_files, run_dir, resume, progress, arch)
+        return export_under_lock(_train_egodepth(config, data_files, run_dir, resume, progress, arch), export)
 
 
 def _train_egodepth(config: EgoDepthConfig, data_files, run_dir: Path, resume: bool, progress: bool,

@@ -1376,7 +1376,9 @@ def _run_train(args) -> int:
             from learned.train import init_distributed_from_env
 
             init_distributed_from_env(config.device)  # under torchrun: join its process group
-        s = run(config, args.data, args.out, resume=args.resume, progress=not args.no_progress)
+        # (the copy written while the run still holds its folder's lock: a resume started after the run lets it go
+        # would otherwise replace the checkpoint before it is copied)
+        s = run(config, args.data, args.out, resume=args.resume, progress=not args.no_progress, export=args.export)
     except (CheckpointError, TrainingError, ValueError, RuntimeError) as exc:
         raise CliError(str(exc)) from exc
     loss = "n/a" if s["final_loss"] is None else f"{s['final_loss']:.5g}"
@@ -1386,9 +1388,7 @@ def _run_train(args) -> int:
     print(f"cmax train: steps {s['start_step']} -> {s['steps']} in {s['seconds']:.1f} s, last loss {loss}")
     print(f"  checkpoint -> {s['checkpoint']}\n  metrics -> {s['metrics']}")
     if args.export is not None:
-        from learned.train import export_checkpoint
-
-        print(f"  weights only -> {export_checkpoint(s['checkpoint'], args.export)}")
+        print(f"  weights only -> {s['export']}")
     return 0
 
 

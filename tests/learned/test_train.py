@@ -776,6 +776,35 @@ def test_export_checkpoint_predicts_the_same(straight, sim_file, tmp_path):
     assert "optimizer" not in load_checkpoint(slim)
 
 
+def test_the_export_is_written_while_the_run_folder_is_locked(straight, sim_file, tmp_path, monkeypatch):
+    """cmax train --export copied the checkpoint after the run had given up its folder's lock: a resume started
+    in that gap could replace the checkpoint before it was copied."""
+    from scripts.cli import main
+
+    _, run = straight
+    copy = tmp_path / "run"
+    shutil.copytree(run, copy)
+    seen = []
+    real = train_mod.export_checkpoint
+
+    def export(checkpoint, out):  # what another trainer starting now would find
+        try:
+            with train_mod.run_lock(copy):
+                seen.append("free")
+        except train_mod.RunInUseError:
+            seen.append("locked")
+        return real(checkpoint, out)
+
+    monkeypatch.setattr(train_mod, "export_checkpoint", export)
+    slim = tmp_path / "slim.pt"
+    assert main(["train", "--data", str(sim_file), "--out", str(copy), "--resume", "--steps", "7", "--no-progress",
+                 "--export", str(slim)]) == 0
+    assert seen == ["locked"]
+    assert load_checkpoint(slim)["step"] == 7 and load_checkpoint(slim)["resumable"] is False
+    out = train(dataclasses.replace(CFG, steps=8), sim_file, copy, resume=True, progress=False, export=slim)
+    assert seen == ["locked", "locked"] and out["export"] == slim and load_checkpoint(slim)["step"] == 8
+
+
 def test_tensorboard_scalars_when_installed(sim_file, tmp_path, monkeypatch):
     # tensorboard is not installed here: a stand-in SummaryWriter records what the trainer would log
     import sys
