@@ -152,6 +152,13 @@ _RESUMABLE_CHANGES = ("steps", "checkpoint_every", "num_workers", "device", "thr
 # again as absolute, or with a trailing slash, is the same file)
 PATH_FIELDS = ("calib", "teacher_files", "val_data", "val_gt", "init_checkpoint")
 VALIDATION_NAME = "validation.csv"
+#: The most torch threads a config may ask for: far past any machine's cores (100,000 exhausted the process's
+#: resources and killed it), under which a run's own share is given.
+MAX_THREADS = 1024
+#: The most one tensor of a training batch may take, as the config fixes it (the event volume of a batch, the
+#: loss's canvas): a setting past it (a num_bins or canvas_margin_px of 2**60) is named, not left to torch's
+#: allocation error, or the loss kernel's integer overflow, that named no setting.
+MAX_BATCH_TENSOR_BYTES = 16 << 30
 
 
 def _paths(value) -> tuple[str, ...]:
@@ -289,6 +296,18 @@ class TrainConfig:
         if isinstance(self.canvas_margin_px, bool) or not isinstance(self.canvas_margin_px, int) \
                 or self.canvas_margin_px < 0:
             bad("canvas_margin_px", "must be a non-negative integer")
+        (h, w), bound = self.crop, f"over the {MAX_BATCH_TENSOR_BYTES >> 30} GiB a batch's tensor may take"
+        volume = self.batch_size * self.num_bins * h * w * 4
+        if volume > MAX_BATCH_TENSOR_BYTES:
+            bad("num_bins", f"a batch's event volume (batch_size {self.batch_size} x num_bins x crop {h} x {w}, "
+                            f"float32) would take {volume / 2 ** 30:.4g} GiB, {bound}; use fewer bins (the paper: 9), "
+                            "a smaller crop or a smaller batch")
+        m = self.canvas_margin_px
+        canvas = self.batch_size * 2 * (h + 2 * m) * (w + 2 * m) * 8
+        if canvas > MAX_BATCH_TENSOR_BYTES:
+            bad("canvas_margin_px", f"the loss's canvas of a batch (batch_size {self.batch_size} x 2 polarities x "
+                                    f"(H + 2 margin) x (W + 2 margin), float64) would take {canvas / 2 ** 30:.4g} GiB, "
+                                    f"{bound}; use a margin of about the largest flow in pixels")
         if self.backend not in ("auto", "numba", "torch"):
             bad("backend", "must be 'auto', 'numba' or 'torch'")
         if not isinstance(self.device, str):  # (torch took 5 for cuda:5, and named neither the field nor the file)
@@ -300,6 +319,9 @@ class TrainConfig:
         if self.threads is not None and (isinstance(self.threads, bool) or not isinstance(self.threads, int)
                                          or self.threads < 1):
             bad("threads", "must be None (torch's default) or a positive integer")
+        if self.threads is not None and self.threads > MAX_THREADS:
+            bad("threads", f"must be at most {MAX_THREADS} (this machine has {os.cpu_count()} cores; one thread per "
+                           "core is torch's default)")
         if isinstance(self.num_residual, bool) or not isinstance(self.num_residual, int) or self.num_residual < 0:
             bad("num_residual", "must be a non-negative integer")
         for name in ("lr", "lambda_smooth", "smooth_eps", "lr_decay", "weight_decay", "loss_eps"):

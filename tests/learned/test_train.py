@@ -552,6 +552,31 @@ def test_config_values_of_the_wrong_type_or_range_are_named(tmp_path):
     assert (c.val_data, c.val_gt) == (str(tmp_path / "d.hdf5"), str(tmp_path / "g.hdf5"))
 
 
+def test_absurd_sizes_are_named_with_their_bound(tmp_path, capsys):
+    """threads = 100000 exhausted the process's resources and killed it, a canvas_margin_px near 2**63 gave the
+    loss kernel's raw integer error and a huge num_bins torch's allocation error, naming no setting."""
+    from scripts.cli import main
+
+    path = tmp_path / "cfg.toml"
+    _assert_refused(path, [
+        ("threads = 100000", r"cfg.toml: TrainConfig.threads = 100000: must be at most 1024 \(this machine has "),
+        ("num_bins = 1000000000", r"TrainConfig.num_bins = 1000000000: a batch's event volume \(batch_size 8 x "
+                                  r"num_bins x crop 256 x 256, float32\) would take 1.953e\+06 GiB, over the 16 GiB"),
+        ("canvas_margin_px = 9223372036854775000", r"TrainConfig.canvas_margin_px = 9223372036854775000: the loss's "
+                                                   r"canvas of a batch .* over the 16 GiB a batch's tensor may take"),
+    ])
+    ok = TrainConfig(threads=1024, num_bins=900, canvas_margin_px=1000)  # generous: far past any sensible run
+    assert (ok.threads, ok.num_bins, ok.canvas_margin_px) == (1024, 900, 1000)
+    with pytest.raises(ValueError, match="EgoDepthConfig.num_bins = 10000000"):
+        from learned.train_egodepth import EgoDepthConfig
+
+        EgoDepthConfig(num_bins=10 ** 7)
+    assert main(["train", "--data", str(path), "--out", str(tmp_path / "run"), "--threads", "100000",
+                 "--no-progress"]) == 2
+    assert "TrainConfig.threads = 100000: must be at most 1024" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
+
+
 def test_config_values_that_would_be_misread_are_refused(tmp_path):
     """A fractional or textual crop was truncated / converted, the text "no" for a switch counted as true, and
     an infinite flow bound passed the check to give a NaN loss at step 1."""
