@@ -553,7 +553,36 @@ def read_checkpoint(path: str | os.PathLike, expected_format: str = CHECKPOINT_F
     for key in ("num_events", "crop"):
         if key not in ckpt["config"]:
             raise CheckpointError(f"{path}: checkpoint's config has no {key!r}")
+    _check_checkpoint_values(path, ckpt)
     return ckpt, hashlib.sha256(data).hexdigest()
+
+
+def _is_count(value, least: int) -> bool:
+    """``value`` is an integer (not a bool) >= ``least``."""
+    return isinstance(value, int) and not isinstance(value, bool) and value >= least
+
+
+def checkpoint_value_error(path, field: str, value, why: str) -> CheckpointError:
+    """The error for a checkpoint entry of the wrong type or range (a hand-edited or damaged file): ``field``
+    as the checkpoint holds it (``'step'``, ``config 'crop'``)."""
+    return CheckpointError(f"{path}: checkpoint's {field} = {value!r}: {why} (a hand-edited or damaged checkpoint; "
+                           "use the run's own, or an intact copy)")
+
+
+def _check_checkpoint_values(path: Path, ckpt: dict) -> None:
+    """The entries prediction and resume read as numbers, of the types :func:`train` writes (a ``step`` of
+    None or text, a ``crop`` of one integer, a ``num_events`` of text gave a TypeError traceback or int()'s
+    bare words)."""
+    if not _is_count(ckpt["step"], 0):
+        raise checkpoint_value_error(path, "'step'", ckpt["step"], "must be a non-negative integer (the optimiser "
+                                     "steps it was trained for)")
+    cfg = ckpt["config"]
+    if not _is_count(cfg["num_events"], 2):
+        raise checkpoint_value_error(path, "config 'num_events'", cfg["num_events"], "must be an integer >= 2 (the "
+                                     "events per training sample)")
+    crop = cfg["crop"]
+    if not isinstance(crop, (list, tuple)) or len(crop) != 2 or not all(_is_count(c, 1) for c in crop):
+        raise checkpoint_value_error(path, "config 'crop'", crop, "must be [H, W], two positive integers")
 
 
 def model_from_checkpoint(ckpt: dict, path: str | os.PathLike = "checkpoint", builder=None) -> FlowNet:

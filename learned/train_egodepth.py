@@ -105,6 +105,7 @@ from .train import (
     TrainConfig,
     check_device,
     check_resume,
+    checkpoint_value_error,
     export_under_lock,
     model_from_checkpoint,
     read_checkpoint,
@@ -260,7 +261,33 @@ def read_egodepth_checkpoint(path: str | os.PathLike) -> tuple[dict, str]:
     ckpt, sha256 = read_checkpoint(path, CHECKPOINT_FORMAT)
     if "cameras" not in ckpt:
         raise CheckpointError(f"{path}: checkpoint has no 'cameras'")
+    _check_cameras(path, ckpt)
     return ckpt, sha256
+
+
+def _check_cameras(path, ckpt: dict) -> None:
+    """The training cameras and the ``rectify`` setting as :func:`train_egodepth` writes them (prediction reads
+    them; a hand-edited entry gave a KeyError or TypeError traceback, or float()'s bare words)."""
+    cams = ckpt["cameras"]
+    if not isinstance(cams, dict) or not all(isinstance(cams.get(k), dict) for k in ("left", "right")):
+        raise checkpoint_value_error(path, "'cameras'", cams, "must be a table with the tables 'left' and 'right'")
+
+    def number(v):
+        return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+    for side, keys in (("left", ("fx", "fy", "cx", "cy")), ("right", ("baseline_m",))):
+        for key in keys:
+            v = cams[side].get(key, "<missing>")
+            if not number(v):
+                raise checkpoint_value_error(path, f"cameras {side} {key!r}", v, "must be a finite number")
+    size = cams["left"].get("sensor_size", "<missing>")
+    if not isinstance(size, (list, tuple)) or len(size) != 2 or not all(
+            isinstance(n, int) and not isinstance(n, bool) and n >= 1 for n in size):
+        raise checkpoint_value_error(path, "cameras left 'sensor_size'", size, "must be [H, W], two positive integers")
+    if "calib" in cams and not isinstance(cams["calib"], str):
+        raise checkpoint_value_error(path, "cameras 'calib'", cams["calib"], "must be a path (text)")
+    if not isinstance(ckpt["config"].get("rectify", False), bool):  # (bool("no") is True)
+        raise checkpoint_value_error(path, "config 'rectify'", ckpt["config"]["rectify"], "must be true or false")
 
 
 def egodepth_model_from_checkpoint(ckpt: dict, path: str | os.PathLike = "checkpoint") -> EgoDepthNet:

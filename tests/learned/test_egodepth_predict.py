@@ -222,3 +222,36 @@ def test_the_recorded_hash_is_of_the_bytes_the_weights_came_from(trained, tmp_pa
     monkeypatch.setattr(lpe, "egodepth_model_from_checkpoint", then_another_file)
     out = predict_egodepth(ckpt, seq["data"], 4, tmp_path / "p.h5", frame_step=4, progress=False)
     assert read_result(out, load_flow=False).attrs["checkpoint_sha256"] == used
+
+
+def test_hand_edited_training_cameras_are_named_with_their_file_and_field(trained, tmp_path, capsys):
+    """A checkpoint's cameras or rectify setting edited by hand gave a KeyError / TypeError traceback or
+    float()'s bare words (the text "no" for rectify counted as true)."""
+    import re
+
+    import torch
+
+    from learned.train import CheckpointError
+
+    seq, ckpt_path = trained
+    ckpt = torch.load(ckpt_path, weights_only=False)
+    cams = ckpt["cameras"]
+    path = tmp_path / "edited.pt"
+    for edited, why in (
+            ({**ckpt, "cameras": [1, 2]}, r"'cameras' = \[1, 2\]: must be a table with the tables 'left' and 'right'"),
+            ({**ckpt, "cameras": {**cams, "right": {**cams["right"], "baseline_m": "x"}}},
+             r"cameras right 'baseline_m' = 'x': must be a finite number"),
+            ({**ckpt, "cameras": {**cams, "left": {k: v for k, v in cams["left"].items() if k != "fx"}}},
+             r"cameras left 'fx' = '<missing>': must be a finite number"),
+            ({**ckpt, "cameras": {**cams, "left": {**cams["left"], "sensor_size": 5}}},
+             r"cameras left 'sensor_size' = 5: must be \[H, W\]"),
+            ({**ckpt, "config": {**ckpt["config"], "rectify": "no"}},
+             r"config 'rectify' = 'no': must be true or false"),
+            ({**ckpt, "step": None}, r"'step' = None: must be a non-negative integer")):
+        torch.save(edited, path)
+        message = rf"edited.pt: checkpoint's {why}.* \(a hand-edited or damaged checkpoint"
+        with pytest.raises(CheckpointError, match=message):
+            predict_egodepth(path, seq["data"], 1, tmp_path / "p.h5", progress=False)
+        assert main(["predict", "--model", "egodepth", "--checkpoint", str(path), "--data", str(seq["data"]), "--dt",
+                     "1", "--out", str(tmp_path / "p.h5"), "--no-progress"]) == 2
+        assert re.search(message, capsys.readouterr().err)

@@ -446,6 +446,38 @@ def test_a_checkpoint_without_the_config_prediction_reads_is_named(straight, sim
             predict(tmp_path / "broken.pt", sim_file, 1, tmp_path / "p.h5", progress=False)
 
 
+def test_a_hand_edited_checkpoint_entry_is_named_with_its_file_and_field(straight, sim_file, tmp_path, capsys):
+    """A step of None or text, a crop of one integer or a num_events of text ended predict in a TypeError
+    traceback or int()'s bare words (and a resume at the loop's int(ckpt["step"]))."""
+    from learned.predict import predict
+    from scripts.cli import main
+
+    _, run = straight
+    ckpt = load_checkpoint(run / "checkpoint.pt")
+    path = tmp_path / "edited.pt"
+    for field, value, why in (
+            ("step", None, r"'step' = None: must be a non-negative integer"),
+            ("step", "x", r"'step' = 'x': must be a non-negative integer"),
+            ("step", True, r"'step' = True: must be a non-negative integer"),
+            ("crop", 5, r"config 'crop' = 5: must be \[H, W\], two positive integers"),
+            ("crop", [32, "64"], r"config 'crop' = \[32, '64'\]: must be \[H, W\]"),
+            ("num_events", "600", r"config 'num_events' = '600': must be an integer >= 2")):
+        edited = {**ckpt, field: value} if field == "step" else {**ckpt, "config": {**ckpt["config"], field: value}}
+        torch.save(edited, path)
+        message = rf"edited.pt: checkpoint's {why}.*\(a hand-edited or damaged checkpoint"
+        with pytest.raises(CheckpointError, match=message):
+            predict(path, sim_file, 1, tmp_path / "p.h5", progress=False)
+        assert main(["predict", "--checkpoint", str(path), "--data", str(sim_file), "--dt", "1", "--out",
+                     str(tmp_path / "p.h5"), "--no-progress"]) == 2
+        assert re.search(message, capsys.readouterr().err)
+        assert not (tmp_path / "p.h5").exists()
+    copy = tmp_path / "run"
+    shutil.copytree(run, copy)
+    torch.save({**torch.load(copy / "checkpoint.pt", weights_only=False), "step": "x"}, copy / "checkpoint.pt")
+    with pytest.raises(CheckpointError, match=r"checkpoint.pt: checkpoint's 'step' = 'x'"):
+        train(dataclasses.replace(CFG, steps=7), sim_file, copy, resume=True, progress=False)
+
+
 class _RunsCode:
     """A pickled object that runs a command as it is loaded (what a plain pickle of a checkpoint allows)."""
 
