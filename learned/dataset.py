@@ -20,6 +20,12 @@ A sample (dict): ``volume`` (B, h, w) float32; ``x``, ``y`` (n,) float32 crop co
 ``file_index``, ``start`` ints. :func:`collate_event_windows` concatenates the events of a batch and
 adds ``offsets`` (B + 1,), the layout the loss op expects.
 
+Bad event values: each file's events are checked at evenly spaced rows as the dataset opens it
+(:func:`check_event_sample`: a file wrong throughout is refused before a run writes anything, without
+reading a long recording up front), and every window as it is read (:meth:`cmax.mvsec.MvsecData.events`:
+a NaN time or a coordinate outside the sensor between those rows; the trainer stops with
+:class:`learned.train.TrainingDataError`, naming the step, file, rows and problem).
+
 DataLoader workers: the files are opened lazily in each process (a reader opened in a parent is not
 reused after a fork), and the package sets numba's ``workqueue`` threading layer
 (``cmax._numba_setup``), so forked workers survive numba's parallel kernels.
@@ -35,13 +41,38 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from cmax.mvsec import MvsecData
+from cmax.mvsec import MvsecData, MvsecFormatError
 from cmax.result_file import read_result, read_window_flow
 
 from .ops import offsets_from_sizes
 from .volume import event_volume
 
-__all__ = ["EventWindowDataset", "collate_event_windows"]
+__all__ = ["EventWindowDataset", "check_event_sample", "collate_event_windows"]
+
+#: Events read from each data file as a dataset opens it (evenly spaced; the first and the last among them).
+SAMPLE_CHECK_EVENTS = 65
+
+
+def check_event_sample(data: MvsecData, count: int = SAMPLE_CHECK_EVENTS) -> None:
+    """Raise :class:`cmax.mvsec.MvsecFormatError`, naming the file, its events key and the row, where one of
+    ``count`` evenly spaced events of ``data`` (the first and the last among them) is not a valid event (a
+    NaN / inf value, a coordinate outside the sensor, a polarity other than +-1) or where their times go back.
+
+    A check of the whole file at the cost of ``count`` single-row reads, made as a dataset opens its files:
+    a file whose events are wrong throughout (a column in other units, unsorted rows) is refused before a run
+    writes anything, without reading a long recording up front. A bad row between these is found as its
+    window is read (:meth:`cmax.mvsec.MvsecData.events` checks every window it returns; the trainer names
+    the step and keeps its last good checkpoint)."""
+    n = data.num_events
+    if n < 1:
+        return
+    previous = None
+    for i in np.unique(np.linspace(0, n - 1, min(int(count), n)).round().astype(np.int64)).tolist():
+        t = float(data.events(i, i + 1).t[0])  # (the row's values checked, the file and rows named)
+        if previous is not None and t < previous[1]:
+            raise MvsecFormatError(f"{data.path}: davis/{data.camera}/events: not sorted by time: t[{previous[0]}] = "
+                                   f"{previous[1]!r} > t[{i}] = {t!r} (MVSEC files hold events in time order)")
+        previous = (i, t)
 
 
 class EventWindowDataset(Dataset):
@@ -105,6 +136,8 @@ class EventWindowDataset(Dataset):
             try:
                 n = data.num_events
                 size = data.sensor_size
+                if n >= self.num_events:
+                    check_event_sample(data)
             finally:
                 data.close()
             if n < self.num_events:

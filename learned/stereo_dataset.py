@@ -57,7 +57,7 @@ from cmax.se3 import twist_to_pose
 from cmax.stereo import NO_MOTION_DEPTH
 from cmax.stereo_sync import SYNC_TOLERANCE_S, check_stereo_sync, event_span
 
-from .dataset import EventWindowDataset, _check_teacher, collate_event_windows
+from .dataset import EventWindowDataset, _check_teacher, check_event_sample, collate_event_windows
 from .egodepth_geometry import crop_intrinsics, relative_motion_to_pose
 from .volume import event_volume
 
@@ -215,6 +215,8 @@ class StereoEventWindowDataset(Dataset):
             if not lf.exists():
                 raise FileNotFoundError(f"StereoEventWindowDataset: {lf}: no such file")
             size, _, _ = check_stereo_file(lf, rf, max_time_offset_s, max_sync_offset_s)
+            with MvsecData(rf, "right", size) as right_data:  # (the left events: by self.left below)
+                check_event_sample(right_data)
             try:
                 left_camera.check_sensor_size(size)
                 right_camera.check_sensor_size(size)

@@ -120,6 +120,7 @@ __all__ = [
     "CHECKPOINT_FORMAT",
     "CheckpointError",
     "TrainConfig",
+    "TrainingDataError",
     "TrainingError",
     "KNOWN_FORMATS",
     "RunInUseError",
@@ -183,6 +184,11 @@ class TrainingError(RuntimeError):
 
 class CheckpointError(ValueError):
     """A checkpoint that is missing, unreadable, or of another architecture / config."""
+
+
+class TrainingDataError(TrainingError, ValueError):
+    """A window of the training data that is not valid events, found as it was read during the run (the
+    message names the step, the file, its rows and the problem; the last good checkpoint is kept)."""
 
 
 class RunInUseError(RuntimeError):
@@ -891,8 +897,11 @@ def train(config: TrainConfig, data_files: str | os.PathLike | Sequence[str | os
         FileExistsError: ``run_dir`` already holds a checkpoint and ``resume`` is False.
         RunInUseError: another process is training in ``run_dir`` (:func:`run_lock`).
         CheckpointError: ``resume`` without a checkpoint, or one of another architecture / config.
-        TrainingError: a non-finite loss or gradient (the last good checkpoint is kept).
-        ValueError / FileNotFoundError: bad config or data (from the dataset).
+        TrainingError: a non-finite loss or gradient (the last good checkpoint is kept); its subclass
+            TrainingDataError (a ValueError too) for a window of the data found not to be valid events as it
+            was read (a NaN time, a coordinate outside the sensor: the file, rows and problem named).
+        ValueError / FileNotFoundError: bad config or data (from the dataset; each file's events are checked
+            at evenly spaced rows as it is opened, :func:`learned.dataset.check_event_sample`).
     """
     if not isinstance(config, TrainConfig):
         raise TypeError(f"config must be a TrainConfig, got {type(config).__name__}")
@@ -1188,7 +1197,17 @@ def _run_training(config, run_dir: Path, ckpt: dict | None, model: torch.nn.Modu
                             worker_init_fn=_ignore_sigint if config.num_workers > 0 else None,
                             generator=torch.Generator().manual_seed(config.seed * 1_000_003))
         dataset.set_epoch(epoch)
-        for batch in loader:
+        loaded = iter(loader)
+        while True:
+            try:
+                batch = next(loaded)
+            except StopIteration:
+                break
+            except ValueError as exc:  # a window of the data that is not valid events (each checked as it is read)
+                at = (epoch + 1, 0) if position >= batches_per_epoch else (epoch, position)
+                raise TrainingDataError(f"step {step + 1}: the training data: {_loader_error(exc)} (samples "
+                                        f"{batches.batch(*at)} of epoch {at[0]}); stopped, the last good checkpoint "
+                                        f"is kept ({_last_good(ckpt_path)})") from exc
             if position >= batches_per_epoch:  # (a checkpoint saved at an epoch's end before 2026-12-14)
                 epoch, position = epoch + 1, 0
                 scheduler.step()
@@ -1252,6 +1271,18 @@ def _run_training(config, run_dir: Path, ckpt: dict | None, model: torch.nn.Modu
     return {"steps": step, "start_step": start_step, "final_loss": losses[-1] if losses else None,
             "losses": losses, "validation": validations, "checkpoint": ckpt_path, "metrics": metrics_path,
             "seconds": time.perf_counter() - t_start}
+
+
+def _loader_error(exc: BaseException) -> str:
+    """The words of a dataset's error, as the DataLoader passes it on: a worker's comes back as an error of its
+    class whose message is the worker's whole traceback ("Caught MvsecFormatError in DataLoader worker process
+    0. Original Traceback ..."), whose last line is the error's own."""
+    text = str(exc)
+    if "Original Traceback" not in text:
+        return text
+    last = [line for line in text.splitlines() if line.strip()][-1].strip()
+    head, sep, rest = last.partition(": ")
+    return rest if sep and head.rsplit(".", 1)[-1] == type(exc).__name__ else last
 
 
 def _validate(config: TrainConfig, run_dir: Path, ckpt_path: Path, step: int) -> dict:

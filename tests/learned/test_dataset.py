@@ -171,3 +171,40 @@ def test_teacher_flow_follows_crop_and_flips(sim_file, tmp_path):
         EventWindowDataset(sim_file, num_events=1000, crop=CROP, teacher_files=[teacher])
     with pytest.raises(ValueError, match="1 teacher files for 2 data files"):
         EventWindowDataset([sim_file, sim_file], num_events=N, crop=CROP, teacher_files=[teacher])
+
+
+def _edited_copy(src, dst, row: int, column: int, value):
+    """A copy of the MVSEC file ``src`` with event ``row``'s ``column`` (x, y, t, p) set to ``value``."""
+    import shutil
+
+    import h5py
+
+    shutil.copyfile(src, dst)
+    with h5py.File(dst, "r+") as f:
+        ev = f["davis/left/events"]
+        values = ev[row]
+        values[column] = value
+        ev[row] = values
+    return dst
+
+
+def test_events_that_are_wrong_throughout_a_file_are_named_as_it_is_opened(sim_file, tmp_path):
+    """A NaN time or a coordinate outside the sensor was found only as its window was drawn, after a run had
+    begun writing: a file's evenly spaced rows (its first and last among them) are checked as it is opened."""
+    from cmax.mvsec import MvsecFormatError
+    from learned.dataset import SAMPLE_CHECK_EVENTS, check_event_sample
+
+    n = MvsecData(sim_file).num_events
+    last = n - 1
+    middle = int(np.linspace(0, last, SAMPLE_CHECK_EVENTS).round()[SAMPLE_CHECK_EVENTS // 2])
+    for name, row, column, value, why in (
+            ("nan", 0, 2, np.nan, r"rows \[0, 1\): field 't' holds 1 NaN/inf value\(s\)"),
+            ("x", last, 0, 1e6, rf"rows \[{last}, {n}\): coordinates outside the sensor .*x in \[1000000.0, "),
+            ("back", middle, 2, 0.0, rf"not sorted by time: t\[\d+\] = .* > t\[{middle}\] = 0.0"),
+            ("pol", middle, 3, 0.5, rf"rows \[{middle}, {middle + 1}\): polarity")):
+        bad = _edited_copy(sim_file, tmp_path / f"{name}_data.hdf5", row, column, value)
+        with pytest.raises(MvsecFormatError, match=rf"{name}_data.hdf5: davis/left/events: {why}"):
+            EventWindowDataset(bad, num_events=N, crop=CROP, num_bins=5)
+    with MvsecData(sim_file) as data:  # (an intact file passes; a file with fewer rows than the sample too)
+        check_event_sample(data)
+        check_event_sample(data, count=10 ** 6)

@@ -132,6 +132,27 @@ def test_unsynchronised_or_truncated_right_events(seq, tmp_path):
     assert len(ok) == len(_dataset(seq))
 
 
+def test_right_events_wrong_at_a_checked_row_are_named_as_the_file_is_opened(seq, tmp_path):
+    """The right camera's events were checked only as each window was read; its evenly spaced rows (the last
+    among them) are checked as the file is opened, as the left camera's."""
+    import shutil
+
+    import h5py
+
+    paths, _, _ = seq
+    bad = tmp_path / "bad_data.hdf5"
+    shutil.copyfile(paths["data"], bad)
+    with h5py.File(bad, "r+") as f:
+        ev = f["davis/right/events"]
+        last = ev.shape[0] - 1
+        values = ev[last]
+        values[1] = 1e6  # a y far outside the sensor
+        ev[last] = values
+    with pytest.raises(MvsecFormatError, match=rf"bad_data.hdf5: davis/right/events: rows \[{last}, {last + 1}\): "
+                                               r"coordinates outside the sensor"):
+        _dataset(seq, files=bad)
+
+
 def test_calibration_without_baseline(seq, tmp_path):
     paths, _, _ = seq
     st = read_camchain(paths["camchain"])

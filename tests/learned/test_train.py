@@ -327,6 +327,37 @@ def test_a_device_other_than_cpu_or_an_existing_gpu_is_named(sim_file, tmp_path,
     assert not (tmp_path / "m").exists()
 
 
+@pytest.mark.parametrize("workers", [0, 1])
+def test_a_bad_event_found_as_its_window_is_read_stops_the_run_naming_it(straight, sim_file, tmp_path, workers):
+    """A NaN time between the rows checked as the file is opened stopped the run with the dataset's bare error
+    (through a DataLoader worker: torch's message holding the worker's whole traceback), not naming the step
+    or what was kept."""
+    import h5py
+
+    with h5py.File(sim_file, "r") as f:
+        n = f["davis/left/events"].shape[0]
+    checked = set(np.linspace(0, n - 1, 65).round().astype(int).tolist())  # (learned.dataset.SAMPLE_CHECK_EVENTS)
+    row = next(i for i in range(3000, n) if i not in checked)
+    bad = tmp_path / "bad_data.hdf5"
+    shutil.copyfile(sim_file, bad)
+    with h5py.File(bad, "r+") as f:
+        values = f["davis/left/events"][row]
+        values[2] = np.nan
+        f["davis/left/events"][row] = values
+    run = tmp_path / "run"
+    config = dataclasses.replace(CFG, num_workers=workers, checkpoint_every=1)
+    with pytest.raises(ValueError) as caught:  # (the first epoch draws every sample)
+        train(config, bad, run, progress=False)
+    message = str(caught.value)
+    assert type(caught.value).__name__ == "TrainingDataError" and isinstance(caught.value, TrainingError)
+    assert "Traceback" not in message and "\n" not in message
+    step = int(re.match(r"step (\d+): the training data: ", message).group(1))
+    assert re.search(r"bad_data.hdf5: davis/left/events: rows \[\d+, \d+\): field 't' holds 1 NaN/inf value\(s\) "
+                     r"\(samples \[\d+, \d+\] of epoch 0\); stopped, the last good checkpoint is kept \(", message)
+    assert (f"{run / 'checkpoint.pt'}, step {step - 1})" in message if step > 1
+            else message.endswith("(none written yet)"))
+
+
 def test_stale_temporaries_are_removed_and_cuda_needs_a_device(straight, sim_file, tmp_path):
     _, run = straight
     copy = tmp_path / "run"
