@@ -156,6 +156,12 @@ VALIDATION_NAME = "validation.csv"
 #: The most torch threads a config may ask for: far past any machine's cores (100,000 exhausted the process's
 #: resources and killed it), under which a run's own share is given.
 MAX_THREADS = 1024
+#: The most DataLoader worker processes a config may ask for (each a forked copy of the trainer: 100,000 would
+#: try to start as many processes).
+MAX_WORKERS = 256
+#: The most residual blocks a config may ask for (the paper: 2; each adds two convolutions of 8 x base channels:
+#: 10**9 built blocks until memory ran out, naming no setting).
+MAX_RESIDUAL = 100
 #: The most one tensor of a training batch may take, as the config fixes it (the event volume of a batch, the
 #: loss's canvas): a setting past it (a num_bins or canvas_margin_px of 2**60) is named, not left to torch's
 #: allocation error, or the loss kernel's integer overflow, that named no setting.
@@ -322,6 +328,9 @@ class TrainConfig:
             bad("seed", "must be an integer in [0, 2**32) (numpy's global seed takes no more)")
         if isinstance(self.num_workers, bool) or not isinstance(self.num_workers, int) or self.num_workers < 0:
             bad("num_workers", "must be a non-negative integer")
+        if self.num_workers > MAX_WORKERS:
+            bad("num_workers", f"must be at most {MAX_WORKERS} (DataLoader worker processes; this machine has "
+                               f"{os.cpu_count()} cores)")
         if self.threads is not None and (isinstance(self.threads, bool) or not isinstance(self.threads, int)
                                          or self.threads < 1):
             bad("threads", "must be None (torch's default) or a positive integer")
@@ -330,6 +339,8 @@ class TrainConfig:
                            "core is torch's default)")
         if isinstance(self.num_residual, bool) or not isinstance(self.num_residual, int) or self.num_residual < 0:
             bad("num_residual", "must be a non-negative integer")
+        if self.num_residual > MAX_RESIDUAL:
+            bad("num_residual", f"must be at most {MAX_RESIDUAL} (residual blocks; the paper: 2)")
         for name in ("lr", "lambda_smooth", "smooth_eps", "lr_decay", "weight_decay", "loss_eps"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):

@@ -101,6 +101,7 @@ from .network import WIDTHS
 from .stereo_dataset import StereoEventWindowDataset, collate_stereo_windows
 from .train import (
     KNOWN_FORMATS,
+    MAX_BATCH_TENSOR_BYTES,
     CheckpointError,
     TrainConfig,
     check_device,
@@ -210,6 +211,12 @@ class EgoDepthConfig(TrainConfig):
         w = self.census_window
         if isinstance(w, bool) or not isinstance(w, int) or w < 3 or w % 2 == 0:
             bad("census_window", "must be an odd integer >= 3")
+        (h, cw), census = self.crop, self.batch_size * (w * w - 1) * self.crop[0] * self.crop[1] * 4
+        if census > MAX_BATCH_TENSOR_BYTES:  # (torch's allocation error named no setting)
+            bad("census_window", f"the census of a batch's images (batch_size {self.batch_size} x (w*w - 1) channels "
+                                 f"x crop {h} x {cw}, float32) would take {census / 2 ** 30:.4g} GiB, over the "
+                                 f"{MAX_BATCH_TENSOR_BYTES >> 30} GiB a batch's tensor may take; use a smaller window "
+                                 "(default 5)")
         if self.camera != "left":
             bad("camera", "the egodepth network trains on both cameras (samples are drawn on the left one)")
         if self.max_flow_px_per_bin is not None:

@@ -122,6 +122,12 @@ def test_config_checks(seq, tmp_path):
         train_egodepth(EgoDepthConfig(**BASE), seq["data"], tmp_path, progress=False)
     with pytest.raises(ValueError, match="census_window"):
         EgoDepthConfig(census_window=4)
+    # a census window of 10001 (10**8 channels a pixel) gave torch's allocation error, naming no setting
+    with pytest.raises(ValueError, match=r"EgoDepthConfig.census_window = 10001: the census of a batch's images "
+                                         r"\(batch_size 8 x \(w\*w - 1\) channels x crop 256 x 256, float32\) would "
+                                         r"take 1.954e\+05 GiB, over the 16 GiB"):
+        EgoDepthConfig(census_window=10001)
+    assert EgoDepthConfig(census_window=51).census_window == 51  # (generous: the default is 5)
     with pytest.raises(ValueError, match="EgoDepthConfig.camera"):
         EgoDepthConfig(camera="right")
     with pytest.raises(ValueError, match="EgoDepthConfig.val_data"):

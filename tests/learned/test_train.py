@@ -628,6 +628,11 @@ def test_absurd_sizes_are_named_with_their_bound(tmp_path, capsys):
         ("canvas_margin_px = 9223372036854775000", r"TrainConfig.canvas_margin_px = 9223372036854775000: the loss's "
                                                    r"canvas of a batch .* over the 16 GiB a batch's tensor may take"),
     ])
+    _assert_refused(path, [  # (100,000 worker processes forked; 10**9 residual blocks built until memory ran out)
+        ("num_workers = 100000", r"TrainConfig.num_workers = 100000: must be at most 256 \(DataLoader worker"),
+        ("num_residual = 1000000000", r"TrainConfig.num_residual = 1000000000: must be at most 100"),
+    ])
+    assert (TrainConfig(num_workers=256).num_workers, TrainConfig(num_residual=100).num_residual) == (256, 100)
     ok = TrainConfig(threads=1024, num_bins=900, canvas_margin_px=1000)  # generous: far past any sensible run
     assert (ok.threads, ok.num_bins, ok.canvas_margin_px) == (1024, 900, 1000)
     with pytest.raises(ValueError, match="EgoDepthConfig.num_bins = 10000000"):
