@@ -927,6 +927,8 @@ def train(config: TrainConfig, data_files: str | os.PathLike | Sequence[str | os
         if path is not None and not Path(path).is_file():
             raise FileNotFoundError(f"TrainConfig.{name} = {path!r}: no such file (the validation sequence's "
                                     f"{'*_data.hdf5' if name == 'val_data' else '*_gt.hdf5'}; cmax train --val)")
+    if config.val_data is not None:
+        _check_validation_windows(config)
     if arch.get("model", "flow") != "flow":
         raise TypeError(f"train() trains the flow network; a {type(config).__name__} goes to "
                         "learned.train_egodepth.train_egodepth")
@@ -1315,6 +1317,20 @@ def _validate(config: TrainConfig, run_dir: Path, ckpt_path: Path, step: int) ->
     s = m.get("sequence_metrics") or {}
     return {"step": step, "aee": s.get("aee", float("nan")), "outlier_pct": s.get("outlier_pct", float("nan")),
             "n_windows": s.get("n_windows", 0)}
+
+
+def _check_validation_windows(config: TrainConfig) -> None:
+    """ValueError where the validation sequence holds no window of ``val_dt`` frames: each validation then
+    scored an AEE of NaN over 0 windows, silently, checkpoint after checkpoint. (A validation file that is not
+    MVSEC-format is named here too, not after the first ``checkpoint_every`` steps.)"""
+    from cmax.mvsec import MvsecData
+
+    with MvsecData(config.val_data, "left") as data:  # (the camera learned.predict.predict validates on)
+        frames = int(data.image_ts.shape[0])
+    if frames <= config.val_dt:
+        raise ValueError(f"TrainConfig.val_dt = {config.val_dt}: the validation sequence {config.val_data} has "
+                         f"{frames} grayscale frames, so no window of val_dt frames (at most {max(frames - 1, 0)} "
+                         "there); use a smaller val_dt or a longer sequence (cmax train --val)")
 
 
 def _last_good(ckpt_path: Path) -> str:

@@ -764,6 +764,23 @@ def test_missing_validation_files_are_named_before_training(sim_file, tmp_path):
         assert not (tmp_path / "run").exists()
 
 
+def test_a_validation_window_longer_than_the_sequence_is_named_before_training(sim_file, tmp_path):
+    """A val_dt past the validation sequence's frames scored an AEE of NaN over 0 windows at every checkpoint,
+    silently."""
+    from cmax.mvsec import MvsecData
+
+    gt = sim_file.with_name(sim_file.name.replace("_data.hdf5", "_gt.hdf5"))
+    with MvsecData(sim_file) as data:
+        frames = data.image_ts.shape[0]
+    cfg = dataclasses.replace(CFG, steps=2, checkpoint_every=1, val_data=str(sim_file), val_gt=str(gt),
+                              val_dt=frames)
+    with pytest.raises(ValueError, match=rf"TrainConfig.val_dt = {frames}: the validation sequence .*_data.hdf5 has "
+                                         rf"{frames} grayscale frames, so no window of val_dt frames \(at most "
+                                         rf"{frames - 1} there\)"):
+        train(cfg, sim_file, tmp_path / "run", progress=False)
+    assert not (tmp_path / "run").exists()
+
+
 def test_dataloader_workers_and_progress_bar_give_the_same_run(straight, sim_file, tmp_path, capsys):
     summary, _ = straight
     s = train(dataclasses.replace(CFG, num_workers=2), sim_file, tmp_path, progress=True)
