@@ -598,8 +598,9 @@ def _check_checkpoint_values(path: Path, ckpt: dict) -> None:
         raise checkpoint_value_error(path, "config 'num_events'", cfg["num_events"], "must be an integer >= 2 (the "
                                      "events per training sample)")
     crop = cfg["crop"]
-    if not isinstance(crop, (list, tuple)) or len(crop) != 2 or not all(_is_count(c, 1) for c in crop):
-        raise checkpoint_value_error(path, "config 'crop'", crop, "must be [H, W], two positive integers")
+    if not isinstance(crop, (list, tuple)) or len(crop) != 2 or not all(_is_count(c, 1) and c % 16 == 0 for c in crop):
+        raise checkpoint_value_error(path, "config 'crop'", crop, "must be [H, W], two positive integers, multiples of "
+                                     "16 (the network's input)")
 
 
 def model_from_checkpoint(ckpt: dict, path: str | os.PathLike = "checkpoint", builder=None) -> FlowNet:

@@ -492,6 +492,9 @@ def test_a_hand_edited_checkpoint_entry_is_named_with_its_file_and_field(straigh
             ("step", True, r"'step' = True: must be a non-negative integer"),
             ("crop", 5, r"config 'crop' = 5: must be \[H, W\], two positive integers"),
             ("crop", [32, "64"], r"config 'crop' = \[32, '64'\]: must be \[H, W\]"),
+            # (FlowNet's own words, naming neither the checkpoint nor its config)
+            ("crop", [40, 40], r"config 'crop' = \[40, 40\]: must be \[H, W\], two positive integers, multiples of "
+                               r"16 \(the network's input\)"),
             ("num_events", "600", r"config 'num_events' = '600': must be an integer >= 2")):
         edited = {**ckpt, field: value} if field == "step" else {**ckpt, "config": {**ckpt["config"], field: value}}
         torch.save(edited, path)
