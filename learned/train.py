@@ -1047,6 +1047,10 @@ def check_resume(run_dir: Path, resume: bool, arch: dict, config, checkpoint_for
     if missing:  # (a KeyError of the loop's first lines, before)
         raise CheckpointError(f"cannot resume: {ckpt_path} has no {', '.join(map(repr, missing))} (the training "
                               "state a resume continues from); resume from the run's own checkpoint")
+    for key in ("epoch", "position"):  # (a negative one drew other batches than the run's, silently)
+        if not _is_count(ckpt[key], 0):
+            raise checkpoint_value_error(ckpt_path, repr(key), ckpt[key], "must be a non-negative integer (where in "
+                                         "the data order the run stopped)")
     if ckpt["arch"] != arch:
         raise CheckpointError(f"{ckpt_path}: the checkpoint is of another architecture {ckpt['arch']}, the "
                               f"config gives {arch}; use the run's own config or another run folder")

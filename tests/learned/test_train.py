@@ -295,6 +295,11 @@ def test_a_checkpoint_without_the_state_a_resume_needs_is_named(straight, sim_fi
         with pytest.raises(CheckpointError, match=rf"cannot resume: .*checkpoint.pt has no '{key}' \(the training "
                                                   r"state a resume continues from\)"):
             train(dataclasses.replace(CFG, steps=7), sim_file, copy, resume=True, progress=False)
+    for key, value in (("position", -3), ("epoch", -1), ("epoch", "0")):  # (-3 drew other batches, silently)
+        torch.save({**state, key: value}, copy / "checkpoint.pt")
+        with pytest.raises(CheckpointError, match=rf"checkpoint.pt: checkpoint's '{key}' = {value!r}: must be a "
+                                                  r"non-negative integer \(where in the data order the run stopped\)"):
+            train(dataclasses.replace(CFG, steps=7), sim_file, copy, resume=True, progress=False)
     torch.save({**state, "optimizer": {"state": {}, "param_groups": []}}, copy / "checkpoint.pt")
     with pytest.raises(CheckpointError, match=r"cannot resume: the training state in .*checkpoint.pt does not fit "
                                               r"this run \(ValueError: loaded state dict has a different number"):
