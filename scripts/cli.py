@@ -1387,7 +1387,7 @@ def _run_train(args) -> int:
               "steps: nothing to train (raise --steps to continue)", file=sys.stderr)
     print(f"cmax train: steps {s['start_step']} -> {s['steps']} in {s['seconds']:.1f} s, last loss {loss}")
     print(f"  checkpoint -> {s['checkpoint']}\n  metrics -> {s['metrics']}")
-    if args.export is not None:
+    if s.get("export") is not None:  # (under torchrun, process 0 alone writes the copy)
         print(f"  weights only -> {s['export']}")
     return 0
 

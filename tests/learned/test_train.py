@@ -923,6 +923,25 @@ def test_the_export_is_written_while_the_run_folder_is_locked(straight, sim_file
     assert seen == ["locked", "locked"] and out["export"] == slim and load_checkpoint(slim)["step"] == 8
 
 
+def test_a_process_other_than_the_first_writes_no_export_and_says_none(straight, sim_file, tmp_path, monkeypatch,
+                                                                      capsys):
+    """Under torchrun only process 0 writes the --export copy (export_under_lock); the other processes' cmax train
+    then read the summary's "export", which they lack: a KeyError traceback, and a failed rank for torchrun."""
+    from scripts.cli import main
+
+    _, run = straight
+    copy = tmp_path / "run"
+    shutil.copytree(run, copy)
+    shutil.copytree(run, copy / "rank1")  # (process 1's own checkpoint and logs, out of process 0's way)
+    monkeypatch.setattr(train_mod, "distributed_rank_world", lambda: (1, 1))
+    slim = tmp_path / "slim.pt"
+    assert main(["train", "--data", str(sim_file), "--out", str(copy), "--resume", "--steps", "7", "--no-progress",
+                 "--export", str(slim)]) == 0
+    out = capsys.readouterr().out
+    assert "weights only" not in out and f"checkpoint -> {copy / 'rank1' / 'checkpoint.pt'}" in out
+    assert not slim.exists() and load_checkpoint(copy / "rank1" / "checkpoint.pt")["step"] == 7
+
+
 def test_tensorboard_scalars_when_installed(sim_file, tmp_path, monkeypatch):
     # tensorboard is not installed here: a stand-in SummaryWriter records what the trainer would log
     import sys
