@@ -118,11 +118,11 @@ def write_mvsec_gt(path, *, depth_image_rect, depth_image_rect_ts, pose, pose_ts
         flow_dist: (F, 2, H, W) pixel displacement from ``flow_dist_ts[i]`` to ``flow_dist_ts[i+1]``
             (float64; 0 = no GT); flow_dist_ts: (F,) seconds.
         odometry, odometry_ts: optional (P', 4, 4) and (P',), written together or not at all.
+        depth_image_raw: optional (D, H, W), shares ``depth_image_rect_ts``.
+        blended_image_rect: optional (D, H, W, 3) uint8, shares ``depth_image_rect_ts``.
 
     Every ``*_ts`` must be finite and strictly increasing (a repeated time, which the evaluation refuses,
     is refused here, naming the key and the first step).
-        depth_image_raw: optional (D, H, W), shares ``depth_image_rect_ts``.
-        blended_image_rect: optional (D, H, W, 3) uint8, shares ``depth_image_rect_ts``.
 
     Returns:
         The path written.
