@@ -14,17 +14,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .events import EventsError, _sensor_size
+from .events import _whole_size as _size
 
 __all__ = ["CameraError", "PinholeCamera"]
-
-
-def _size(sensor_size) -> tuple[int, int] | None:
-    """``(H, W)`` as two ints of two positive whole numbers, else None."""
-    try:
-        return _sensor_size(sensor_size)
-    except EventsError:
-        return None
 
 
 class CameraError(ValueError):

@@ -395,6 +395,15 @@ def _sensor_size(sensor_size, name: str = "sensor_size") -> tuple[int, int] | No
     return int(values[0]), int(values[1])
 
 
+def _whole_size(size) -> tuple[int, int] | None:
+    """:func:`_sensor_size`'s ``(height, width)`` of two positive whole numbers, or None for anything else (None
+    too): for the callers that raise their own error (a camera's, an image size's)."""
+    try:
+        return None if size is None else _sensor_size(size)
+    except EventsError:
+        return None
+
+
 def from_mvsec(array, sensor_size: tuple[int, int] | None = (260, 346)) -> Events:
     """Events from MVSEC's (N, 4) float64 layout: columns x, y, t [s], p in {-1, +1}."""
     a = np.asarray(array)

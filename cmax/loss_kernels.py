@@ -46,7 +46,8 @@ import numpy as np
 from numba import njit
 
 from . import _numba_setup  # noqa: F401  (threading layer before any kernel compiles)
-from .events import EventsError, _sensor_size
+from .events import _sensor_size
+from .events import _whole_size as _image_shape  # (an image size, or None: the caller's own error)
 
 __all__ = [
     "NORMALIZE_MODES",
@@ -422,14 +423,6 @@ def _sample_kernel(image, xw, yw, channel, height, width):
                 acc += w * flat[base + q]
         out[i] = acc
     return out
-
-
-def _image_shape(shape) -> tuple[int, int] | None:
-    """``(height, width)`` as two ints of an image size given as two positive whole numbers, else None."""
-    try:
-        return _sensor_size(shape)
-    except EventsError:
-        return None
 
 
 def _f64(a, name, n=None, finite=False):
