@@ -245,11 +245,13 @@ def test_set_changes_the_solver_and_is_recorded(sim, tmp_path, capsys):
     rc, _, err = cli(capsys, "solve", sim["data"], "--out", base, *common)
     assert rc == 0, err
     rc, _, err = cli(capsys, "solve", sim["data"], "--out", capped, *common, "--set", "max_iter=(1, 1)",
-                     "--set", "search_steps=0", "--set", "rotation_optimizer=bfgs")  # (a bare word: a text field)
+                     "--set", "search_steps=0", "--set", "rotation_optimizer=lbfgsb")  # (a bare word: a text field)
     assert rc == 0, err
     a, b = read_result(base, load_flow=False), read_result(capped, load_flow=False)
     assert list(b.attrs["solver"]["max_iter"]) == [1, 1] and b.attrs["solver"]["search_steps"] == 0
-    assert b.attrs["solver"]["rotation_optimizer"] == "bfgs" and list(a.attrs["solver"]["max_iter"]) == [30, 8]
+    # (not the default "bfgs": a --set that was dropped would leave the recorded value as it is)
+    assert a.attrs["solver"]["rotation_optimizer"] == "bfgs" and b.attrs["solver"]["rotation_optimizer"] == "lbfgsb"
+    assert list(a.attrs["solver"]["max_iter"]) == [30, 8]
     assert np.all(b.iterations <= 2) and not np.allclose(a.extras["angular_velocity_rad_per_s"],
                                                          b.extras["angular_velocity_rad_per_s"])
     # the patch solver's config takes it too
