@@ -313,9 +313,9 @@ def _write_part(parts: Path, k: int, record: WindowRecord) -> None:
     arrays["status"] = np.asarray(record.status, dtype=np.str_)
     for name, value in record.extras.items():
         arrays[f"extra.{name}"] = np.asarray(value)
-    # not flushed to the disk (sync=False: ~10 ms a part, a quarter of a window's solve): a part that a power
-    # loss left empty or truncated fails :func:`_valid_part` on resume and its window is solved again; the
-    # result file and the manifest are flushed
+    # not flushed to the disk (sync=False: ~10 ms a part, about 10 % of a 30k-event window's solve and over half
+    # of a 30 ms one's): a part that a power loss left empty or truncated fails :func:`_valid_part` on resume and
+    # its window is solved again; the result file and the manifest are flushed
     with atomic_path(_part_path(parts, k), sync=False) as tmp, open(tmp, "wb") as fh:
         np.savez(fh, **arrays)  # uncompressed: deflate saves ~11 % of a float flow at ~24 ms a window
 

@@ -177,11 +177,8 @@ def test_velocities_that_hold_no_numbers_name_the_file_and_key(tmp_path):
         trajectory_from_result(pred, small["gt"])
 
 
-def test_a_nan_gt_pose_restarts_the_chain_and_unsorted_pose_times_are_named(tmp_path):
-    """A NaN GT pose: the windows interpolated from it are left out and the chain restarts after them (as after a
-    flagged window); pose times that do not increase: an error naming the GT file (it named neither)."""
-    import h5py
-
+def _exact_velocities(tmp_path):
+    """(a small simulated sequence's paths, a result of its dt = 1 windows holding the GT's body velocities)."""
     from tests.eval.test_evaluate import body_velocities, make_pred, make_sequence
 
     small = make_sequence(tmp_path)
@@ -189,6 +186,15 @@ def test_a_nan_gt_pose_restarts_the_chain_and_unsorted_pose_times_are_named(tmp_
         w, v = body_velocities(d.frame_windows(1))
     pred = make_pred(tmp_path / "p.h5", small["data"], 1, lambda k, t0, t1: np.zeros(2),
                      extras={"angular_velocity_rad_per_s": w, "linear_velocity": v})
+    return small, pred
+
+
+def test_a_nan_gt_pose_restarts_the_chain_and_unsorted_pose_times_are_named(tmp_path):
+    """A NaN GT pose: the windows interpolated from it are left out and the chain restarts after them (as after a
+    flagged window); pose times that do not increase: an error naming the GT file (it named neither)."""
+    import h5py
+
+    small, pred = _exact_velocities(tmp_path)
     full = trajectory_from_result(pred, small["gt"])
     with h5py.File(small["gt"], "r+") as f:
         f["davis/left/pose"][3] = np.nan
@@ -205,13 +211,7 @@ def test_a_gt_without_two_poses_is_named(tmp_path):
     """A GT pose key holding no pose (or one): an error naming the file and key (an IndexError traceback)."""
     import h5py
 
-    from tests.eval.test_evaluate import body_velocities, make_pred, make_sequence
-
-    small = make_sequence(tmp_path)
-    with MvsecData(small["data"]) as d:
-        w, v = body_velocities(d.frame_windows(1))
-    pred = make_pred(tmp_path / "p.h5", small["data"], 1, lambda k, t0, t1: np.zeros(2),
-                     extras={"angular_velocity_rad_per_s": w, "linear_velocity": v})
+    small, pred = _exact_velocities(tmp_path)
     with h5py.File(small["gt"], "r+") as f:
         for key, empty in (("pose", np.zeros((0, 4, 4))), ("pose_ts", np.zeros(0))):
             del f[f"davis/left/{key}"]
@@ -226,13 +226,7 @@ def test_a_gt_pose_whose_rotation_is_no_rotation_is_named(tmp_path, capsys):
     import h5py
 
     from scripts.cli import main
-    from tests.eval.test_evaluate import body_velocities, make_pred, make_sequence
-
-    small = make_sequence(tmp_path)
-    with MvsecData(small["data"]) as d:
-        w, v = body_velocities(d.frame_windows(1))
-    pred = make_pred(tmp_path / "p.h5", small["data"], 1, lambda k, t0, t1: np.zeros(2),
-                     extras={"angular_velocity_rad_per_s": w, "linear_velocity": v})
+    small, pred = _exact_velocities(tmp_path)
     with h5py.File(small["gt"], "r+") as f:
         f["davis/left/pose"][5, :3, :3] *= 1.01
     with pytest.raises(ValueError, match=r"seq_gt\.hdf5: davis/left/pose: .* davis/left/pose\[5\] has max"):
