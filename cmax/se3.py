@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["ROTATION_TOL", "pose_to_twist", "rotation_log", "twist_to_pose"]
+__all__ = ["ROTATION_TOL", "pose_to_twist", "rotation_defects", "rotation_log", "twist_to_pose"]
 
 
 def _hat(phi: np.ndarray) -> np.ndarray:
@@ -61,6 +61,14 @@ def _checked(name: str, value, dt: float, positive: bool) -> np.ndarray:
 ROTATION_TOL = 1e-5
 
 
+def rotation_defects(m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(off, det)`` (...,) of matrices ``m`` (..., 3, 3): how far each is from a rotation, its largest
+    ``|R^T R - I|`` entry and its determinant (the one measure of this module's and the metrics' checks)."""
+    off = np.abs(np.einsum("...ji,...jk->...ik", m, m) - np.eye(3)).max(axis=(-2, -1), initial=0.0)
+    det = np.linalg.det(m) if m.size else np.ones(m.shape[:-2])
+    return off, det
+
+
 def _check_rotation(name: str, m: np.ndarray) -> None:
     """ValueError naming ``name`` unless ``m`` (..., 3, 3) holds finite rotation matrices (orthonormal within
     :data:`ROTATION_TOL`, determinant > 0)."""
@@ -68,13 +76,12 @@ def _check_rotation(name: str, m: np.ndarray) -> None:
         raise ValueError(f"{name} must have shape (..., 3, 3), got {m.shape}")
     if not np.all(np.isfinite(m)):
         raise ValueError(f"{name} holds NaN/inf")
-    off = np.abs(np.einsum("...ji,...jk->...ik", m, m) - np.eye(3))
-    det = np.linalg.det(m) if m.size else np.ones(m.shape[:-2])
-    bad = (off.max(axis=(-2, -1)) > ROTATION_TOL) | ~(det > 0)
+    off, det = rotation_defects(m)
+    bad = (off > ROTATION_TOL) | ~(det > 0)
     if np.any(bad):
         first = tuple(int(i) for i in np.unravel_index(int(np.argmax(bad)), bad.shape)) if bad.ndim else ()
         raise ValueError(f"{name} must hold rotation matrices (R^T R = I within {ROTATION_TOL:g}, det R = +1); "
-                         f"{name}{list(first) if first else ''} has R^T R off by {float(off[first].max()):.3g} and "
+                         f"{name}{list(first) if first else ''} has R^T R off by {float(off[first]):.3g} and "
                          f"det {float(det[first]):.6g}")
 
 
@@ -115,8 +122,7 @@ def pose_to_twist(rot, t, dt: float) -> tuple[np.ndarray, np.ndarray]:
     m = np.asarray(rot, dtype=np.float64)
     if m.shape[-2:] != (3, 3) or m.shape[:-2] != t.shape[:-1]:
         raise ValueError(f"rot must have shape {t.shape[:-1] + (3, 3)} (t's batch), got {m.shape}")
-    _check_rotation("rot", m)
-    phi = rotation_log(m)
+    phi = rotation_log(m)  # (which refuses a matrix that is not a rotation)
     k = _hat(phi)
     _, c1, c2 = _coefficients(phi)
     vmat = np.eye(3) + c1[..., None, None] * k + c2[..., None, None] * (k @ k)

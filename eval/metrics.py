@@ -21,6 +21,7 @@ from collections.abc import Iterable, Sequence
 
 import numpy as np
 
+from cmax.se3 import rotation_defects
 from eval.protocols import FlowProtocol
 
 __all__ = [
@@ -299,9 +300,7 @@ _ROTATION_TOL = 1e-4
 def _check_rotations(name: str, R: np.ndarray, tol: float = _ROTATION_TOL) -> None:
     """A :class:`MetricsError` naming ``name`` unless every (3, 3) of ``R`` is orthonormal with det +1 within
     ``tol`` (default ``_ROTATION_TOL``; a scaled or reflected matrix has no rotation angle)."""
-    Rs = R.reshape(-1, 3, 3)
-    off = np.abs(np.swapaxes(Rs, -1, -2) @ Rs - np.eye(3)).max(axis=(-2, -1))
-    det = np.linalg.det(Rs)
+    off, det = rotation_defects(R.reshape(-1, 3, 3))
     bad = (off > tol) | (np.abs(det - 1.0) > tol)
     if np.any(bad):
         i = int(np.argmax(bad))
