@@ -69,7 +69,7 @@ from .rigid_fit import fit_rigid_to_flow, sphere_directions
 from .smoothness import charbonnier_smoothness
 
 __all__ = ["EgomotionConfig", "EgomotionResult", "EgomotionSolver", "RotationSolver", "solve_egomotion",
-           "solve_rotation", "sphere_directions", "RIGID_INITS", "ROTATION_OPTIMIZERS"]
+           "solve_rotation", "sphere_directions", "RIGID_FIELDS", "RIGID_INITS", "ROTATION_OPTIMIZERS"]
 
 RIGID_INITS = ("flow", "sweep")
 ROTATION_OPTIMIZERS = ("bfgs", "lbfgsb")
@@ -216,6 +216,14 @@ class EgomotionConfig:
     def to_attrs(self) -> dict:
         """Flat dict of plain values, for HDF5 attributes."""
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
+
+
+#: The fields of :class:`EgomotionConfig` that only the rigid (6-DoF and stereo) solves read: the rotation
+#: solve (:class:`RotationSolver`) reads the others (tested: these changed leave its answer bit for bit).
+RIGID_FIELDS = ("depth_patch_sizes", "rigid_scales", "rigid_max_events", "rigid_max_iter", "rigid_ftol",
+                "num_directions", "rigid_starts", "sweep_flows_px", "sweep_min_events", "sweep_scale",
+                "sweep_max_events", "depth_smooth_weight", "depth_smooth_eps", "rigid_init", "init_patch_size",
+                "init_min_events", "init_directions", "warm_chain")
 
 
 @dataclass(frozen=True)

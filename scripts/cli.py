@@ -301,9 +301,8 @@ def _check_patch_size(args, config, sensor_size) -> None:
 def _solver_config(args):
     """The method's config (``PatchFlowConfig`` / ``EgomotionConfig``) of the options and the ``--set`` items
     (applied after them), a field set either way checked by its option's check (:func:`_check_warm_chain`,
-    rigid_init's method; the patch size needs the sensor: :func:`_check_patch_size`). The other rigid-solve
-    fields of ``EgomotionConfig``, which it shares with ``--method rotation``, are taken there (and recorded)
-    though that solver does not read them."""
+    rigid_init's method; the patch size needs the sensor: :func:`_check_patch_size`). ``--method rotation``
+    refuses a ``--set`` of the fields only the rigid solves read (``cmax.egomotion.RIGID_FIELDS``)."""
     if args.warm_start is not None:  # (before the patch method's return: it refuses --warm-start too)
         _check_warm_chain(args, int(args.warm_start), "--warm-start")
     if args.method == "patch":
@@ -318,10 +317,15 @@ def _solver_config(args):
     item = _set_item(args.settings, "warm_chain")
     if item is not None and config.warm_chain != 0:  # (0: off, the config's default)
         _check_warm_chain(args, config.warm_chain, f"--set {item!r}")
-    item = _set_item(args.settings, "rigid_init")
-    if item is not None and args.method not in ("egomotion", "stereo-egomotion"):  # (--rigid-init's check)
-        raise CliError(f"--set {item!r} applies to --method egomotion|stereo-egomotion, as --rigid-init (--method "
-                       f"{args.method} has no rigid solve to start; it was ignored)")
+    if args.method not in ("egomotion", "stereo-egomotion"):  # (--rigid-init's check, of every rigid field)
+        from cmax.egomotion import RIGID_FIELDS
+
+        for name in RIGID_FIELDS:
+            item = _set_item(args.settings, name)
+            if item is not None:
+                also = ", as --rigid-init" if name == "rigid_init" else ""
+                raise CliError(f"--set {item!r} applies to --method egomotion|stereo-egomotion{also} (a field of "
+                               f"their rigid solve: --method {args.method} does not read it)")
     return config
 
 

@@ -1,5 +1,6 @@
 """Rotation and rigid egomotion solvers on synthetic windows with known motion and a short simulation."""
 
+import dataclasses
 from types import SimpleNamespace
 
 import numpy as np
@@ -8,6 +9,7 @@ from scipy.ndimage import map_coordinates
 
 from cmax.camera import CameraError, PinholeCamera
 from cmax.egomotion import (
+    RIGID_FIELDS,
     EgomotionConfig,
     EgomotionSolver,
     RotationSolver,
@@ -96,6 +98,29 @@ def test_rotation_recovers_roll_of_synthetic_window():
     assert aee <= 0.05 * mean
     assert r.loss_after < r.loss_before
     assert "inverse_depth" not in r.extra_arrays() and "linear_velocity" not in r.extra_arrays()
+
+
+def test_the_rotation_solve_reads_none_of_the_rigid_fields():
+    # RIGID_FIELDS (which cmax solve --method rotation refuses in --set) are the rigid solves' alone: all of
+    # them changed at once leave the rotation answer bit for bit
+    changed = dict(depth_patch_sizes=(48, 24, 12), rigid_scales=(0.25, 0.5, 1.0), rigid_max_events=(500, 900, 0),
+                   rigid_max_iter=(3, 4, 5), rigid_ftol=1e-3, num_directions=5, rigid_starts=2,
+                   sweep_flows_px=(1.0, 3.0), sweep_min_events=3, sweep_scale=0.5, sweep_max_events=700,
+                   depth_smooth_weight=0.5, depth_smooth_eps=0.2, rigid_init="sweep", init_patch_size=24,
+                   init_min_events=5, init_directions=7, warm_chain=3)
+    assert set(changed) == set(RIGID_FIELDS)
+    default = EgomotionConfig()
+    assert all(getattr(default, k) != v for k, v in changed.items())
+    ev = _field_window(rigid_flow_dense(CAM, np.array([0.03, -0.02, 0.04])), seed=3)
+    a = RotationSolver(CAM).solve(ev, 0.0, 1.0)
+    b = RotationSolver(CAM, dataclasses.replace(default, **changed)).solve(ev, 0.0, 1.0)
+    assert a.status == b.status == "ok"
+    np.testing.assert_array_equal(a.angular_velocity_rad_per_s, b.angular_velocity_rad_per_s)
+    np.testing.assert_array_equal(a.flow_px_per_s, b.flow_px_per_s)
+    assert (a.loss_after, a.evaluations) == (b.loss_after, b.evaluations)
+    # (a field the rotation solve does read does change it: the test can tell)
+    c = RotationSolver(CAM, dataclasses.replace(default, eps=0.2)).solve(ev, 0.0, 1.0)
+    assert not np.array_equal(a.angular_velocity_rad_per_s, c.angular_velocity_rad_per_s)
 
 
 def test_rotation_recovers_3d_rotation_from_zero_start():

@@ -398,8 +398,12 @@ def _float32_npz(tmp_path):
          "--set 'warm_chain=4' applies to --method egomotion|stereo-egomotion"),
         # (it was taken and ignored there, while --rigid-init is refused)
         (lambda p: _npz(p), ["--method", "rotation", "--set", "rigid_init=sweep"],
-         "--set 'rigid_init=sweep' applies to --method egomotion|stereo-egomotion, as --rigid-init (--method "
-         "rotation has no rigid solve to start; it was ignored)"),
+         "--set 'rigid_init=sweep' applies to --method egomotion|stereo-egomotion, as --rigid-init (a field of "
+         "their rigid solve: --method rotation does not read it)"),
+        # every field of the rigid solves alone (cmax.egomotion.RIGID_FIELDS) is, not only those with an option
+        (lambda p: _npz(p), ["--method", "rotation", "--set", "eps=0.1", "--set", "rigid_ftol=1e-6"],
+         "--set 'rigid_ftol=1e-6' applies to --method egomotion|stereo-egomotion (a field of their rigid solve: "
+         "--method rotation does not read it)"),
         (lambda p: _npz(p), ["--method", "egomotion", "--set", "warm_chain=1"],
          "--set 'warm_chain=1': warm-start chains of L >= 2 windows"),
         (lambda p: _npz(p), ["--method", "egomotion", "--warm-start", "-1"],
