@@ -14,6 +14,7 @@ time relies on it.
 from __future__ import annotations
 
 import warnings
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -28,11 +29,13 @@ __all__ = [
     "TIME_UNITS",
     "check_events",
     "check_window",
+    "default_time_unit",
     "from_arrays",
     "from_mvsec",
     "from_structured",
     "implausible_time",
     "load_npz",
+    "npz_time_dtype",
     "normalised_time",
 ]
 
@@ -260,6 +263,34 @@ _PLAUSIBLE_TIME_S = 1e10  # (the year 2286: a reading in another unit that lands
 _YEAR_S = 365.25 * 86400.0
 
 
+def default_time_unit(dtype) -> str | None:
+    """The unit the readers take times of ``dtype`` in when no ``time_unit`` is given: ``"us"`` for integers,
+    ``"s"`` for floats; None for timedelta64 (which carries its own unit) and what holds no times."""
+    dtype = np.dtype(dtype)
+    if dtype.kind == "m" or not np.issubdtype(dtype, np.number) or dtype.kind == "c":
+        return None
+    return "us" if np.issubdtype(dtype, np.integer) else "s"
+
+
+def npz_time_dtype(path: str | Path) -> np.dtype:
+    """The dtype of the ``t`` array of the ``.npz`` at ``path``, read from its header (the array itself is not
+    read, except in the rare .npy format 3.0). Errors as :func:`load_npz`'s, naming the file."""
+    path = Path(path)
+    try:
+        with zipfile.ZipFile(path) as archive, archive.open("t.npy") as fh:
+            version = np.lib.format.read_magic(fh)
+            if version == (1, 0):
+                return np.lib.format.read_array_header_1_0(fh)[2]
+            if version == (2, 0):
+                return np.lib.format.read_array_header_2_0(fh)[2]
+        with np.load(path, allow_pickle=False) as data:
+            return data["t"].dtype
+    except KeyError:
+        raise EventsError(f"{path}: missing array(s) ['t']") from None
+    except Exception as exc:  # OSError, zipfile.BadZipFile, ValueError, ...
+        raise EventsError(f"{path}: cannot read as .npz ({type(exc).__name__}: {exc})") from exc
+
+
 def _convert_time(t, time_unit: str | None) -> np.ndarray:
     t = np.asarray(t)
     if not np.issubdtype(t.dtype, np.number) or np.issubdtype(t.dtype, np.complexfloating):
@@ -274,7 +305,7 @@ def _convert_time(t, time_unit: str | None) -> np.ndarray:
         return t / np.timedelta64(1, "s")  # (NaT: NaN, refused as such by Events)
     guessed = time_unit is None
     if guessed:
-        time_unit = "us" if np.issubdtype(t.dtype, np.integer) else "s"
+        time_unit = default_time_unit(t.dtype)
     scale = TIME_UNITS
     if time_unit not in scale:
         raise EventsError(f"unknown time unit {time_unit!r}; use one of {sorted(scale)}")

@@ -70,7 +70,7 @@ from cmax import interrupts
 from cmax.atomic import DISK_FULL
 from cmax.driver import DriverError, InMemorySource, parts_dir_for, run_windows, windows_by_count, windows_by_time
 from cmax.egomotion import RIGID_INITS
-from cmax.events import TIME_UNITS, EventsError, load_npz
+from cmax.events import TIME_UNITS, EventsError, default_time_unit, load_npz, npz_time_dtype
 from cmax.mvsec import MvsecData, MvsecFormatError
 from cmax.patch_flow import PatchFlowConfig, solve_patch_flow
 from cmax.result_file import (
@@ -765,7 +765,9 @@ def _open_input(args):
             window_ms = 30.0 if args.window_ms is None else float(args.window_ms)
             windows = windows_by_time(events, window_ms * 1e-3)
             attrs = {"windowing": "time", "window_ms": window_ms}
-        if args.time_unit is not None:  # (only when given: a resume of an earlier run's result still matches)
+        # (only a unit other than the one the file's times are read in anyway: a resume of a run that gave none
+        # matches one that gives that unit, and the other way round)
+        if args.time_unit is not None and args.time_unit != default_time_unit(npz_time_dtype(path)):
             attrs["time_unit"] = args.time_unit
         return InMemorySource(events), windows, {"input_format": "npz", **attrs}, note
     raise CliError(f"EVENTS must be an MVSEC *_data.hdf5 (.hdf5, .h5) or an .npz with t, x, y, p; "

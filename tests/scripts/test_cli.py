@@ -12,6 +12,7 @@ import h5py
 import numpy as np
 import pytest
 
+from cmax.events import EventsError, default_time_unit, npz_time_dtype
 from cmax.mvsec import MvsecData, write_mvsec_data
 from cmax.result_file import REQUIRED_KEYS, read_result
 from scripts.cli import main
@@ -453,6 +454,53 @@ def test_time_unit_reads_an_npz_of_nanoseconds(tmp_path, capsys):
     rc = main(["info", str(src)])
     err = capsys.readouterr().err
     assert rc == 2 and err.startswith(f"cmax: error: {src}: t: times up to 1.6e+18, read as us"), err
+
+
+def test_a_time_unit_the_file_is_read_in_anyway_is_no_other_setting(tmp_path, capsys):
+    """--time-unit us on an npz of integer times (microseconds by default) is recorded as no setting: a run
+    without it resumes with it and the other way round (both were refused as other settings); another unit
+    is recorded, and a resume without it is refused."""
+    npz = _npz(tmp_path)
+    out = tmp_path / "r.h5"
+    rc, _, err = _run(capsys, npz, "--out", out)
+    assert rc == 0, err
+    assert "time_unit" not in read_result(out, load_flow=False).attrs
+    rc, stdout, err = _run(capsys, npz, "--out", out, "--time-unit", "us", "--resume")
+    assert rc == 0 and "(0 solved now, 3 reused)" in stdout, err
+    given = tmp_path / "given.h5"
+    rc, _, err = _run(capsys, npz, "--out", given, "--time-unit", "us")
+    assert rc == 0, err
+    rc, stdout, err = _run(capsys, npz, "--out", given, "--resume")
+    assert rc == 0 and "(0 solved now, 3 reused)" in stdout, err
+    # float seconds: "s" is their reading; "ms" is another, recorded, and a resume without it is refused
+    x, y, t, p = _moving_events()
+    seconds = tmp_path / "s.npz"
+    np.savez(seconds, t=t, x=x, y=y, p=p, sensor_size=np.array([H, W]))
+    rc, _, err = _run(capsys, seconds, "--out", tmp_path / "s.h5", "--time-unit", "s")
+    assert rc == 0 and "time_unit" not in read_result(tmp_path / "s.h5", load_flow=False).attrs, err
+    ms = tmp_path / "ms.npz"
+    np.savez(ms, t=t * 1e3, x=x, y=y, p=p, sensor_size=np.array([H, W]))
+    rc, _, err = _run(capsys, ms, "--out", tmp_path / "ms.h5", "--time-unit", "ms")
+    assert rc == 0 and read_result(tmp_path / "ms.h5", load_flow=False).attrs["time_unit"] == "ms", err
+    rc, _, err = _run(capsys, ms, "--out", tmp_path / "ms.h5", "--resume")
+    assert rc == 2 and "made with other windows or settings" in err and "time_unit" in err, err
+
+
+def test_npz_time_dtype_reads_the_header(tmp_path):
+    for dtype in (np.int64, np.uint32, np.float64, np.float32):
+        path = tmp_path / f"{np.dtype(dtype).name}.npz"
+        np.savez(path, t=np.arange(3, dtype=dtype), x=np.zeros(3), y=np.zeros(3), p=np.ones(3))
+        assert npz_time_dtype(path) == np.dtype(dtype)
+        np.savez_compressed(path, t=np.arange(3, dtype=dtype), x=np.zeros(3))
+        assert npz_time_dtype(path) == np.dtype(dtype)
+    assert default_time_unit(np.int16) == "us" and default_time_unit(np.float32) == "s"
+    assert default_time_unit("m8[ms]") is None and default_time_unit(np.bool_) is None
+    np.savez(tmp_path / "no_t.npz", x=np.zeros(3))
+    with pytest.raises(EventsError, match=r"no_t.npz: missing array\(s\) \['t'\]"):
+        npz_time_dtype(tmp_path / "no_t.npz")
+    (tmp_path / "bad.npz").write_bytes(b"PK not a zip")
+    with pytest.raises(EventsError, match="bad.npz: cannot read as .npz"):
+        npz_time_dtype(tmp_path / "bad.npz")
 
 
 def test_a_calibration_that_is_not_text_is_a_one_line_error(tmp_path, capsys):
