@@ -125,6 +125,7 @@ class Events:
         """Consecutive windows ``[t0, t0 + window_s)`` covering the events from the first one."""
         if not (window_s > 0 and np.isfinite(window_s)):
             raise EventsError(f"window length must be a positive number of seconds, got {window_s}")
+        window_s = float(window_s)  # (an np.float32 length made every bound float32: 128 s apart at 1.5e9 s)
         if len(self) == 0:
             return []
         start = float(self.t[0])

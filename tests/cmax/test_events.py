@@ -302,6 +302,17 @@ def test_windows_by_time_cover_every_event_once(seed):
         assert all(b == pytest.approx(a + w) for a, b in wins)
 
 
+def test_windows_by_time_of_a_float32_length_keeps_float64_bounds():
+    """start + k w with w an np.float32 was float32 (numpy 2's promotion): at t = 1.5e9 s every bound was 1.5e9
+    and 1.5e9 + 128, so a second of events gave 300 windows, all but the last empty."""
+    t = 1.5e9 + np.linspace(0.0, 1.0, 10)
+    ev = E.from_arrays(np.zeros(10), np.zeros(10), t, np.ones(10))
+    wins = ev.windows_by_time(np.float32(0.25))
+    assert wins == ev.windows_by_time(0.25) and len(wins) == 5
+    assert all(type(a) is float and type(b) is float for a, b in wins)
+    assert [len(ev.slice_time(a, b)) for a, b in wins] == [3, 2, 2, 2, 1]
+
+
 def test_windows_by_time_failing_case():
     # found by the test above: (t_last - t0) / w = 0.9999999999982934 but t0 + w == t_last
     t0, w = 5803.323859868507, 0.09166229257350278
