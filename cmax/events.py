@@ -97,15 +97,17 @@ class Events:
         return float(self.t[-1] - self.t[0]) if len(self) > 1 else 0.0
 
     def slice_index(self, start: int, stop: int) -> Events:
-        """Events ``start:stop`` (indices clipped to the valid range)."""
+        """Events ``start:stop`` (indices clipped to the valid range; integers, else a TypeError)."""
         n = len(self)
-        start = min(max(int(start), 0), n)
-        stop = min(max(int(stop), start), n)
+        start = min(max(_number(start, "start", integer=True), 0), n)
+        stop = min(max(_number(stop, "stop", integer=True), start), n)
         return Events(self.x[start:stop], self.y[start:stop], self.t[start:stop], self.p[start:stop],
                       self.sensor_size)
 
     def slice_time(self, t0_s: float, t1_s: float) -> Events:
-        """Events with ``t0_s <= t < t1_s`` (half open, so consecutive windows never share an event)."""
+        """Events with ``t0_s <= t < t1_s`` (half open, so consecutive windows never share an event; real numbers,
+        else a TypeError)."""
+        t0_s, t1_s = _number(t0_s, "t0_s"), _number(t1_s, "t1_s")
         if not (np.isfinite(t0_s) and np.isfinite(t1_s)):
             raise EventsError(f"window bounds must be finite, got [{t0_s}, {t1_s})")
         if t1_s < t0_s:
@@ -115,17 +117,21 @@ class Events:
         return self.slice_index(i0, i1)
 
     def windows_by_count(self, count: int) -> list[tuple[int, int]]:
-        """Consecutive index ranges of ``count`` events each (the last, shorter one is kept)."""
+        """Consecutive index ranges of ``count`` events each (the last, shorter one is kept; an integer, else a
+        TypeError)."""
+        count = _number(count, "count", integer=True)
         if count < 1:
             raise EventsError(f"events per window must be >= 1, got {count}")
         n = len(self)
         return [(i, min(i + count, n)) for i in range(0, n, count)]
 
     def windows_by_time(self, window_s: float) -> list[tuple[float, float]]:
-        """Consecutive windows ``[t0, t0 + window_s)`` covering the events from the first one."""
+        """Consecutive windows ``[t0, t0 + window_s)`` covering the events from the first one (a real number,
+        else a TypeError)."""
+        # (a Python float: an np.float32 length made every bound float32, 128 s apart at 1.5e9 s)
+        window_s = _number(window_s, "window_s")
         if not (window_s > 0 and np.isfinite(window_s)):
             raise EventsError(f"window length must be a positive number of seconds, got {window_s}")
-        window_s = float(window_s)  # (an np.float32 length made every bound float32: 128 s apart at 1.5e9 s)
         if len(self) == 0:
             return []
         start = float(self.t[0])
@@ -150,6 +156,25 @@ class Events:
         return [(start + k * window_s, start + (k + 1) * window_s) for k in range(count)]
 
 
+def _number(value, name: str, integer: bool = False) -> float | int:
+    """``value`` as a float (an int where ``integer``); a TypeError naming ``name`` unless it is one real number
+    (int, float, numpy scalar or 0-d array; where ``integer``, an integer one). A string or None reached
+    numpy's raw errors, an array its "truth value ... is ambiguous", True was taken as 1 and an index of 1.7
+    as 1."""
+    if isinstance(value, int) and not isinstance(value, bool):  # (numpy holds no int beyond 64 bits)
+        return value if integer else float(value)
+    try:
+        ndim = np.ndim(value)
+    except ValueError:  # (a ragged sequence)
+        ndim = -1
+    if ndim == 0 and np.asarray(value).dtype.kind in ("iu" if integer else "iuf"):
+        return int(value) if integer else float(value)
+    kind = type(value).__name__
+    shown = (f"{value!r} ({kind})" if ndim == 0 else f"{kind} of shape {np.shape(value)}" if ndim > 0
+             else f"a ragged {kind}")
+    raise TypeError(f"{name} must be {'an integer' if integer else 'a real number'}, got {shown}")
+
+
 def check_events(events, name: str = "events") -> None:
     """TypeError naming ``name`` unless ``events`` is an :class:`Events` (a raw array, or another library's
     event type, reached an attribute the solvers read: an AttributeError deep inside them)."""
@@ -163,9 +188,10 @@ def check_window(events: Events, t0_s: float, t1_s: float, sensor_size: tuple[in
     """What a solver needs of its window, beyond what :class:`Events` guarantees: finite bounds; events
     inside them (up to 5 % of the window's length either side: a boundary event of an index convention);
     and, for events without a sensor size, coordinates on the ``sensor_size`` (H, W) the solver works on.
-    Raises :class:`EventsError` naming the problem (TypeError for ``events`` that are no :class:`Events`)."""
+    Raises :class:`EventsError` naming the problem (TypeError for ``events`` that are no :class:`Events`, or bounds
+    that are no real numbers)."""
     check_events(events)
-    t0, t1 = float(t0_s), float(t1_s)
+    t0, t1 = _number(t0_s, "t0_s"), _number(t1_s, "t1_s")
     if not (np.isfinite(t0) and np.isfinite(t1)):
         raise EventsError(f"window bounds must be finite, got [{t0_s}, {t1_s}]")
     n = len(events)
@@ -184,11 +210,13 @@ def check_window(events: Events, t0_s: float, t1_s: float, sensor_size: tuple[in
 
 
 def normalised_time(t_s: np.ndarray, t0_s: float, t1_s: float) -> np.ndarray:
-    """``(t - t0) / (t1 - t0)`` as float64: 0 at the window start, 1 at its end."""
-    duration = float(t1_s) - float(t0_s)
+    """``(t - t0) / (t1 - t0)`` as float64: 0 at the window start, 1 at its end (bounds that are no real numbers:
+    a TypeError)."""
+    t0, t1 = _number(t0_s, "t0_s"), _number(t1_s, "t1_s")
+    duration = t1 - t0
     if not duration > 0:
         raise EventsError(f"zero_duration: window [{t0_s}, {t1_s}] has no positive length")
-    return (np.asarray(t_s, dtype=np.float64) - float(t0_s)) / duration
+    return (np.asarray(t_s, dtype=np.float64) - t0) / duration
 
 
 def _validate(x, y, t, p, sensor_size) -> None:

@@ -322,6 +322,34 @@ def test_windows_by_time_failing_case():
     assert sum(len(ev.slice_time(a, b)) for a, b in wins) == 2
 
 
+def test_window_arguments_that_are_no_numbers_are_a_type_error_naming_them():
+    """slice_time("0", 1) was numpy's raw "ufunc 'isfinite' not supported", an array bound its "truth value ... is
+    ambiguous"; True was a bound of 1 s, a count of 1 and an index of 1, and slice_index(1.7, 5) started at 1."""
+    t = np.array([0.0, 0.1, 0.1, 0.2, 0.3, 0.5])
+    ev = E.from_arrays(np.zeros(6), np.zeros(6), t, np.ones(6))
+    not_reals = ("0", b"0", None, True, np.bool_(False), 1j, np.array([0.0, 1.0]), [[0.0], [1.0, 2.0]])
+    for bad in not_reals:
+        for call, name in ((lambda b: ev.slice_time(b, 1.0), "t0_s"), (lambda b: ev.slice_time(0.0, b), "t1_s"),
+                           (lambda b: ev.windows_by_time(b), "window_s"),
+                           (lambda b: E.check_window(ev, b, 1.0, (1, 1)), "t0_s"),
+                           (lambda b: E.normalised_time(t, 0.0, b), "t1_s")):
+            with pytest.raises(TypeError, match=f"^{name} must be a real number, got "):
+                call(bad)
+    for bad in not_reals + (1.7, 3.0, np.float64(2.0), float("nan")):
+        for call, name in ((lambda b: ev.slice_index(b, 5), "start"), (lambda b: ev.slice_index(0, b), "stop"),
+                           (lambda b: ev.windows_by_count(b), "count")):
+            with pytest.raises(TypeError, match=f"^{name} must be an integer, got "):
+                call(bad)
+    # numbers of any numpy kind (and 0-d arrays) serve as before
+    assert len(ev.slice_time(np.float32(0.0), np.array(0.3))) == 4 and len(ev.slice_time(0, 1)) == 6
+    assert len(ev.slice_index(np.int64(1), np.uint8(4))) == 3 and len(ev.slice_index(0, 2**70)) == 6
+    assert ev.windows_by_count(np.int32(4)) == [(0, 4), (4, 6)]
+    assert all(type(i) is int for w in ev.windows_by_count(np.int64(4)) for i in w)
+    assert len(ev.windows_by_time(np.int64(1))) == 1
+    E.check_window(ev, np.float64(0.0), np.array(0.5), (1, 1))
+    np.testing.assert_allclose(E.normalised_time(t, np.float32(0.0), 1), t)
+
+
 def test_normalised_time():
     np.testing.assert_allclose(E.normalised_time(np.array([2.0, 2.5, 3.0]), 2.0, 3.0), [0.0, 0.5, 1.0])
     with pytest.raises(EventsError, match="zero_duration"):
