@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .events import _number
 from .events import _whole_size as _size
 
 __all__ = ["CameraError", "PinholeCamera"]
@@ -23,11 +24,15 @@ class CameraError(ValueError):
     """Bad intrinsics, or intrinsics that do not fit the events (resolution)."""
 
 
+_INTRINSICS = ("fx", "fy", "cx", "cy", "baseline_m")
+
+
 @dataclass(frozen=True)
 class PinholeCamera:
     """Rectified pinhole camera.
 
-    fx, fy, cx, cy: intrinsics in pixels. sensor_size: (H, W) in pixels.
+    fx, fy, cx, cy: intrinsics in pixels (real numbers, as baseline_m: a string or a bool is a TypeError).
+    sensor_size: (H, W) in pixels.
     baseline_m: for the right camera of a rectified stereo pair, the distance (m) from the left camera
         along +x (``P[0, 3] = -fx b``); 0 for a single / left camera.
     """
@@ -40,19 +45,17 @@ class PinholeCamera:
     baseline_m: float = 0.0
 
     def __post_init__(self) -> None:
-        try:
-            vals = tuple(float(v) for v in (self.fx, self.fy, self.cx, self.cy, self.baseline_m))
-        except (TypeError, ValueError):
-            vals = None
-        if vals is None or not all(np.isfinite(v) for v in vals) or vals[0] <= 0 or vals[1] <= 0:
+        # (float() took the string "200" as 200 px and True as fx = 1 px: a TypeError naming the field)
+        vals = tuple(_number(getattr(self, name), f"PinholeCamera {name}") for name in _INTRINSICS)
+        if not all(np.isfinite(v) for v in vals) or vals[0] <= 0 or vals[1] <= 0:
             raise CameraError(f"intrinsics must be finite with fx, fy > 0, got fx={self.fx}, fy={self.fy}, "
                               f"cx={self.cx}, cy={self.cy}")
         size = _size(self.sensor_size)
         if size is None:  # (a float such as 260.7 was truncated, a third entry ignored)
             raise CameraError(f"sensor_size must be (H, W) positive: two whole numbers, got {self.sensor_size!r}")
         object.__setattr__(self, "sensor_size", size)
-        for name in ("fx", "fy", "cx", "cy", "baseline_m"):
-            object.__setattr__(self, name, float(getattr(self, name)))
+        for name, value in zip(_INTRINSICS, vals, strict=True):
+            object.__setattr__(self, name, value)
 
     @property
     def K(self) -> np.ndarray:

@@ -50,5 +50,15 @@ def test_sizes_and_intrinsics_that_are_not_whole_numbers_are_refused():
         with pytest.raises(CameraError, match="sensor_size must be .H, W., two positive whole numbers"):
             CAM.check_sensor_size(size)
     CAM.check_sensor_size((260.0, np.int32(346)))
-    with pytest.raises(CameraError, match="intrinsics must be finite"):
-        PinholeCamera("a", 200.0, 170.0, 130.0, (260, 346))
+
+
+def test_intrinsics_that_are_strings_or_bools_are_a_type_error_naming_the_field():
+    """float() read the string "200" as an intrinsic and True as fx = 1 px."""
+    good = dict(fx=200.0, fy=210.0, cx=170.0, cy=125.0, sensor_size=(260, 346), baseline_m=0.1)
+    for name in ("fx", "fy", "cx", "cy", "baseline_m"):
+        for bad in ("200", "a", True, np.bool_(False), None, 1 + 0j, np.array([1.0, 2.0])):
+            with pytest.raises(TypeError, match=f"^PinholeCamera {name} must be a real number, got "):
+                PinholeCamera(**{**good, name: bad})
+    cam = PinholeCamera(np.float32(200.0), np.int64(210), 170, np.array(125.0), (260, 346), np.float64(0.1))
+    assert (cam.fx, cam.fy, cam.cx, cam.cy, cam.baseline_m) == (200.0, 210.0, 170.0, 125.0, 0.1)
+    assert all(type(v) is float for v in (cam.fx, cam.fy, cam.cx, cam.cy, cam.baseline_m))
