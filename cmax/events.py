@@ -442,12 +442,20 @@ def from_arrays(x, y, t, p, sensor_size: tuple[int, int] | None = None, *,
 def _sensor_size(sensor_size, name: str = "sensor_size") -> tuple[int, int] | None:
     """``(height, width)`` as two ints, or None; anything but two positive whole numbers is an
     :class:`EventsError` naming the argument ``name`` (not truncated: (60, 80, 3) or (60.7, 80.2) are
-    mistakes). Shared by the image sizes of :mod:`cmax.volume` and :mod:`cmax.loss_kernels`."""
+    mistakes; nor read from strings or bools: ("60", "80"), (True, 80)). Shared by the image sizes of
+    :mod:`cmax.volume` and :mod:`cmax.loss_kernels`."""
     if sensor_size is None:
         return None
     bad = EventsError(f"{name} must be (height, width), two positive integers, got {sensor_size!r}")
     try:
-        values = [float(v) for v in sensor_size]
+        entries = list(sensor_size)
+    except TypeError:
+        raise bad from None
+    no_size = (str, bytes, bool, np.bool_)  # (float() read "26" as a 2 x 6 sensor, and b"26" is 50 x 54)
+    if isinstance(sensor_size, (str, bytes)) or any(isinstance(v, no_size) for v in entries):
+        raise bad
+    try:
+        values = [float(v) for v in entries]
     except (TypeError, ValueError):
         raise bad from None
     if len(values) != 2 or not all(np.isfinite(v) and v >= 1 and v == round(v) for v in values):

@@ -42,7 +42,7 @@ def test_bad_input():
 def test_sizes_and_intrinsics_that_are_not_whole_numbers_are_refused():
     """A sensor size of 260.7 rows was truncated to 260 (and a third entry ignored): the camera then checked
     events against the wrong resolution, and check_sensor_size passed (260.5, 346) for a 260 x 346 camera."""
-    for size in ((260.7, 346), (260, 346, 3), (0, 346), ("a", 346), None):
+    for size in ((260.7, 346), (260, 346, 3), (0, 346), ("a", 346), None, ("260", "346"), "26", (True, 346)):
         with pytest.raises(CameraError, match="sensor_size must be"):
             PinholeCamera(200.0, 200.0, 170.0, 130.0, size)
     assert PinholeCamera(200.0, 200.0, 170.0, 130.0, (np.int64(260), 346.0)).sensor_size == (260, 346)

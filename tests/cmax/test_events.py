@@ -419,6 +419,16 @@ def test_constructor_checks_sensor_size():
     assert ev.x is x  # the arrays are not copied
 
 
+def test_sensor_sizes_of_strings_or_bools_are_refused():
+    """float() read ("260", "346") as a size, True as 1 row, the string "26" as a 2 x 6 sensor (b"26": 50 x 54)."""
+    x, y, t, p = _arrays()
+    for bad in (("60", "80"), "26", b"26", (True, 80), (60, np.bool_(True)), np.array(["60", "80"]),
+                np.array([True, True])):
+        with pytest.raises(EventsError, match="sensor_size must be .height, width., two positive integers"):
+            E.from_arrays(x, y, t, p, sensor_size=bad)
+    assert E.from_arrays(x, y, t, p, sensor_size=np.array([60, 80])).sensor_size == (60, 80)
+
+
 @pytest.mark.parametrize("pol", [[0, 2, 0, 2], [-1, 0, 1, 1], [1, 1, 3, 1], [0.5, 1, 1, 1]])
 def test_bad_polarity_encoding(pol):
     with pytest.raises(EventsError, match="not one of the encodings"):
