@@ -42,17 +42,29 @@ __all__ = [
 ]
 
 
-def image_variance(image: np.ndarray) -> tuple[float, np.ndarray]:
-    """Variance of an (H, W) image over all its pixels, and its gradient d var / d image."""
+def _measured_image(image) -> np.ndarray:
+    """``image`` as float64; a ValueError unless it is a non-empty (H, W) array (an empty one's measure was 0 / 0:
+    NaN with numpy's "Mean of empty slice"; a 1-D one an IndexError of the gradient, a 3-D one measured
+    along its first two axes only)."""
     img = np.asarray(image, dtype=np.float64)
+    if img.ndim != 2 or img.size == 0:
+        raise ValueError(f"image must be a non-empty (H, W) array, got shape {img.shape}")
+    return img
+
+
+def image_variance(image: np.ndarray) -> tuple[float, np.ndarray]:
+    """Variance of an (H, W) image over all its pixels, and its gradient d var / d image (an empty image, or
+    one that is not 2-D, is a ValueError)."""
+    img = _measured_image(image)
     m = img.size
     centred = img - img.mean()
     return float((centred ** 2).sum() / m), 2.0 * centred / m
 
 
 def gradient_magnitude(image: np.ndarray) -> tuple[float, np.ndarray]:
-    """Mean over pixels of |grad I|^2 with forward differences, and its gradient d/d image."""
-    img = np.asarray(image, dtype=np.float64)
+    """Mean over pixels of |grad I|^2 with forward differences, and its gradient d/d image (of an (H, W) image;
+    an empty one, or one that is not 2-D, is a ValueError)."""
+    img = _measured_image(image)
     m = img.size
     gx = img[:, 1:] - img[:, :-1]
     gy = img[1:, :] - img[:-1, :]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 
@@ -65,6 +67,18 @@ def test_image_measures_and_their_gradients():
             e[r, c] = h
             fd = (measure(img + e)[0] - measure(img - e)[0]) / (2 * h)
             assert g[r, c] == pytest.approx(fd, rel=1e-6, abs=1e-9)
+
+
+def test_image_measures_refuse_empty_and_not_2d_images():
+    """image_variance of an empty image was NaN (numpy's "Mean of empty slice"), gradient_magnitude's 0 / 0;
+    a 1-D image was an IndexError of the latter."""
+    for measure in (image_variance, gradient_magnitude):
+        for shape in ((0, 5), (4, 0), (0, 0), (5,), (2, 3, 4), ()):
+            with pytest.raises(ValueError, match=r"image must be a non-empty \(H, W\) array, got shape "
+                                                 + re.escape(str(shape))):
+                measure(np.ones(shape))
+        value, grad = measure([[2.0]])  # one pixel: no spread, no differences
+        assert value == 0.0 and grad.shape == (1, 1)
 
 
 @pytest.mark.parametrize("seed", [0, 1])
