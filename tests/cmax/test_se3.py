@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 
-from cmax.se3 import pose_to_twist, twist_to_pose
+from cmax.se3 import pose_to_twist, rotation_log, twist_to_pose
 
 
 def naive_pose(w, v, dt):
@@ -107,3 +107,46 @@ def test_a_matrix_that_is_not_a_rotation_is_refused():
     w32, _ = pose_to_twist(R.astype(np.float32), t, 0.1)
     np.testing.assert_allclose(w32, [0.3, -0.2, 0.5], atol=1e-5)
     assert rotation_log(batch).shape == (2, 3) and rotation_log(np.zeros((0, 3, 3))).shape == (0, 3)
+
+
+AXES = [(1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0), (1.0, -2.0, 3.0), (-1.0, -1.0, 1.0), (0.3, -0.9, 0.1),
+        (-0.2, 0.1, -0.97), (1e-3, -1.0, 2e-3)]
+
+
+@pytest.mark.parametrize("gap", [0.5, 1e-3, 1e-6, 1e-8, 1e-12, 0.0])
+def test_rotation_log_near_pi_matches_the_exponential(gap):
+    """The skew part sin(a) n of R vanishes at pi: divided by sin a of the trace's arccos, it gave the angle 2e-3 rad
+    off at pi - 1e-6, a vector 2.6e8 rad long at pi - 1e-8, and 9.9 rad for pi about (-1, -1, 1)."""
+    angle = np.pi - gap
+    for axis in AXES:
+        n = np.asarray(axis) / np.linalg.norm(axis)
+        R = expm(np.array([[0.0, -n[2], n[1]], [n[2], 0.0, -n[0]], [-n[1], n[0], 0.0]]) * angle)
+        phi = rotation_log(R)
+        assert np.linalg.norm(phi) == pytest.approx(angle, abs=1e-14)
+        if gap > 0:  # (at pi, -pi n is the same rotation)
+            np.testing.assert_allclose(phi, angle * n, atol=1e-14)
+        else:
+            assert min(np.abs(phi - angle * n).max(), np.abs(phi + angle * n).max()) < 1e-14
+        np.testing.assert_allclose(twist_to_pose(phi, np.zeros(3), 1.0)[0], R, atol=1e-14)
+        v = np.array([0.5, -1.0, 2.0])  # pose_to_twist through it: the naive exponential of its twist is the pose
+        R0, t0 = naive_pose(angle * n / 0.1, v, 0.1)
+        w2, v2 = pose_to_twist(R0, t0, 0.1)
+        R2, t2 = naive_pose(w2, v2, 0.1)
+        np.testing.assert_allclose(R2, R0, atol=1e-13)
+        np.testing.assert_allclose(t2, t0, atol=1e-13)
+
+
+def test_rotation_log_of_float32_rotations_near_pi_and_across_its_two_regimes():
+    rng = np.random.default_rng(5)
+    n = rng.normal(size=(400, 3))
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    # a float32-stored rotation's angle was 0.075 rad off at pi - 1e-3
+    for angle in (np.pi - 1e-3, np.pi - 1e-6, np.pi):
+        R, _ = twist_to_pose(n * angle, np.zeros(3), 1.0)
+        phi = rotation_log(R.astype(np.float32))
+        np.testing.assert_allclose(np.linalg.norm(phi, axis=-1), angle, atol=1e-6)
+        np.testing.assert_allclose(twist_to_pose(phi, np.zeros(3), 1.0)[0], R, atol=1e-6)
+    # the skew part's direction up to pi / 2, the symmetric part's beyond: both right on either side of the switch
+    angles = np.concatenate([rng.uniform(0.0, np.pi, 300), np.pi / 2 + rng.uniform(-1e-9, 1e-9, 100)])
+    R, _ = twist_to_pose(n * angles[:, None], np.zeros(3), 1.0)
+    np.testing.assert_allclose(rotation_log(R.reshape(20, 20, 3, 3)).reshape(400, 3), n * angles[:, None], atol=2e-15)
