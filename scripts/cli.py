@@ -1195,6 +1195,7 @@ def _imu_settings(args) -> dict:
 
 def _run_simulate(args) -> int:
     from eval.simulator import list_scenes, simulate
+    from eval.simulator.simulate import camera_scale_error
 
     scenes = list(list_scenes())
     if args.list:
@@ -1215,6 +1216,9 @@ def _run_simulate(args) -> int:
         raise CliError(f"--name must be a plain file name prefix, got {args.name!r}")
     if not (math.isfinite(args.camera_scale) and 0 < args.camera_scale <= 4):
         raise CliError(f"--camera-scale must be in (0, 4], got {args.camera_scale}")
+    small = camera_scale_error(args.camera_scale)  # (SimConfig's check of the camera's size)
+    if small:
+        raise CliError(f"--camera-scale {small}")
     extra = {} if args.camera_scale == 1.0 else {"camera_scale": float(args.camera_scale)}
     if args.lens != "pinhole":
         extra["lens"] = args.lens

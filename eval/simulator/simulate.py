@@ -45,6 +45,8 @@ import numpy as np
 
 from .camera import (
     MVSEC_BASELINE_M,
+    MVSEC_HEIGHT,
+    MVSEC_WIDTH,
     PinholeCamera,
     StereoRig,
     flow_from_depth,
@@ -64,10 +66,12 @@ from .trajectories import (
 
 __all__ = [
     "IMU_NOISE_PRESETS",
+    "MIN_CAMERA_SIDE_PX",
     "SCENES",
     "SimConfig",
     "SimResult",
     "build_scene",
+    "camera_scale_error",
     "imu_errors",
     "imu_has_errors",
     "imu_yaml",
@@ -87,11 +91,32 @@ SCENES = {
 }
 
 
+#: The fewest pixels a simulated camera may have on a side: cmax's flow and egomotion solvers work on 16 px
+#: patches by default (``PatchFlowConfig.patch_size``, ``EgomotionConfig.init_patch_size``), so a smaller
+#: image holds not one of them; it also sees too little to fire events (at ``camera_scale`` 0.001 the camera
+#: was 2 x 2 and wrote a sequence of no events)
+MIN_CAMERA_SIDE_PX = 16
+
+
+def camera_scale_error(scale: float) -> str | None:
+    """Why the finite ``scale`` > 0 cannot be a ``camera_scale``, or None: the camera it gives has fewer than
+    :data:`MIN_CAMERA_SIDE_PX` pixels on a side (the check of :class:`SimConfig` and of ``cmax simulate
+    --camera-scale``)."""
+    cam = PinholeCamera().scaled(scale)
+    w, h = int(cam.width), int(cam.height)
+    if min(w, h) >= MIN_CAMERA_SIDE_PX:
+        return None
+    least = MIN_CAMERA_SIDE_PX / min(MVSEC_WIDTH, MVSEC_HEIGHT)
+    return (f"{scale:g} gives a {w} x {h} (W x H) camera, too small: it needs at least {MIN_CAMERA_SIDE_PX} px "
+            f"on a side (the flow and egomotion solvers' default patch), which a scale of {least:.2g} or more gives")
+
+
 @dataclass(frozen=True)
 class SimConfig:
     """Simulator settings (all have defaults; units in the names).
 
-    Camera: ``camera_scale`` scales MVSEC's 346 x 260 DAVIS geometry (f, c scaled along), ``baseline_m``.
+    Camera: ``camera_scale`` scales MVSEC's 346 x 260 DAVIS geometry (f, c scaled along; at least
+    :data:`MIN_CAMERA_SIDE_PX` on a side), ``baseline_m``.
     Motion: ``speed_scale`` (indoor / rotation trajectories), ``driving_speed_mps``, ``still_start_s`` (the
     camera stands still for that long first, then starts smoothly: :class:`~.trajectories.StillStart`).
     Sensor: ``contrast_threshold`` (log units), ``threshold_sigma`` (per-pixel std, log units),
@@ -157,6 +182,9 @@ class SimConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
                 raise ValueError(f"SimConfig.{name} must be a finite number > 0, got {v!r}")
+        small = camera_scale_error(self.camera_scale)
+        if small:
+            raise ValueError(f"SimConfig.camera_scale {small}")
         nonneg = ["still_start_s", "imu_rate_hz", "threshold_sigma", "refractory_s", "noise_rate_hz",
                   "hot_pixel_fraction", "hot_pixel_rate_hz", "time_resolution_s", "flash_amp_log",
                   "flash_global_amp_log",

@@ -517,3 +517,21 @@ def test_a_sequence_the_disk_cannot_hold_is_refused_before_hdf5_starts(tmp_path,
         simulate("indoor_flying", tmp_path / "out", duration_s=0.05, seed=0, progress=False, camera_scale=0.25,
                  name="sim")
     assert e.value.errno == errno.ENOSPC and list((tmp_path / "out").iterdir()) == []
+
+
+def test_a_camera_too_small_to_use_is_refused_by_simconfig_and_the_cli(tmp_path, capsys):
+    """camera_scale 0.001 gave a 2 x 2 camera and wrote a sequence of no events: a camera needs 16 px on a
+    side (the solvers' default patch), in SimConfig and in ``cmax simulate --camera-scale`` alike."""
+    from scripts.cli import main
+
+    with pytest.raises(ValueError, match=r"SimConfig.camera_scale 0.001 gives a 2 x 2 \(W x H\) camera, too small: "
+                                         r"it needs at least 16 px on a side .*a scale of 0.062 or more"):
+        SimConfig(camera_scale=0.001)
+    with pytest.raises(ValueError, match=r"camera_scale 0.059 gives a 20 x 15 \(W x H\) camera"):
+        SimConfig(camera_scale=0.059)
+    assert SimConfig(camera_scale=0.062).camera.shape == (16, 21)  # the scale the message names is enough
+    for scale in ("0.001", "0.059"):
+        rc = main(["simulate", "rotation", "--out", str(tmp_path / "cli"), "--camera-scale", scale, "--no-progress"])
+        err = capsys.readouterr().err
+        assert rc == 2 and f"cmax: error: --camera-scale {scale} gives a " in err and "too small" in err, err
+    assert not (tmp_path / "cli").exists()
