@@ -1230,8 +1230,11 @@ def _run_simulate(args) -> int:
     name = args.name or f"sim_{args.scene}_s{args.seed}"
     _refuse_existing([Path(args.out) / f"{name}{suffix}" for suffix in ("_data.hdf5", "_gt.hdf5", "_calib")],
                      args.overwrite, "simulate")
-    paths = simulate(args.scene, args.out, name=args.name, duration_s=float(args.duration), seed=int(args.seed),
-                     progress=not args.no_progress, **extra)
+    try:
+        paths = simulate(args.scene, args.out, name=args.name, duration_s=float(args.duration), seed=int(args.seed),
+                         progress=not args.no_progress, **extra)
+    except ValueError as exc:  # (a simulation in which no event fired, say)
+        raise CliError(str(exc)) from exc
     counts = paths.get("num_events", {})
     imu = [f"still for {args.still_start:g} s"] if args.still_start > 0 else []
     imu += [] if args.imu_noise == "ideal" else [f"{args.imu_noise} IMU noise"]

@@ -730,6 +730,9 @@ def simulate(scene: str, out_dir, name: str | None = None, duration_s: float = 4
     Returns:
         ``{"data", "gt", "calib_dir", "camchain", "rectification_maps", "num_events": {side: N},
         "render_steps"}``.
+
+    Raises:
+        ValueError: bad arguments, or a simulation in which a camera fired no event (nothing is written).
     """
     config = config or SimConfig()
     if overrides:
@@ -741,6 +744,13 @@ def simulate(scene: str, out_dir, name: str | None = None, duration_s: float = 4
     if not name or os.sep in name or name.startswith("."):
         raise ValueError(f"invalid sequence name {name!r}")
     result = run_simulation(scene, duration_s, seed, config)
+    empty = [side for side, ev in result.events.items() if ev.shape[0] == 0]
+    if empty:  # (a sequence whose every window cmax solve would flag too_few_events)
+        raise ValueError(
+            f"simulate {scene!r}, {duration_s:g} s: the {' and '.join(empty)} camera{'s' * (len(empty) > 1)} fired "
+            f"no event (no pixel crossed contrast_threshold={config.contrast_threshold:g}, and noise_rate_hz="
+            f"{config.noise_rate_hz:g} and hot_pixel_fraction={config.hot_pixel_fraction:g} gave no noise): "
+            f"nothing was written to {out_dir}; simulate longer, with a lower threshold or with noise")
     paths = write_result(result, out_dir, name)
     paths["num_events"] = {s: int(result.events[s].shape[0]) for s in result.events}
     paths["render_steps"] = result.render_steps

@@ -535,3 +535,21 @@ def test_a_camera_too_small_to_use_is_refused_by_simconfig_and_the_cli(tmp_path,
         err = capsys.readouterr().err
         assert rc == 2 and f"cmax: error: --camera-scale {scale} gives a " in err and "too small" in err, err
     assert not (tmp_path / "cli").exists()
+
+
+def test_a_simulation_in_which_no_event_fires_writes_nothing(tmp_path, capsys):
+    """A contrast threshold nothing crosses, without noise, gave an MVSEC file of no events: refused, naming
+    the settings, before anything is written (also from the CLI: a simulation too short to fire)."""
+    from scripts.cli import main
+
+    with pytest.raises(ValueError, match=r"simulate 'rotation', 0.02 s: the left and right cameras fired no event "
+                                         r"\(no pixel crossed contrast_threshold=1e\+06, and noise_rate_hz=0 and "
+                                         r"hot_pixel_fraction=0 gave no noise\): nothing was written"):
+        simulate("rotation", tmp_path / "out", duration_s=0.02, seed=0, progress=False, camera_scale=0.1,
+                 contrast_threshold=1e6, noise_rate_hz=0.0, hot_pixel_fraction=0.0)
+    assert not (tmp_path / "out").exists()
+    rc = main(["simulate", "rotation", "--out", str(tmp_path / "cli"), "--duration", "0.0005", "--camera-scale",
+               "0.07", "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "cameras fired no event" in err and "Traceback" not in err, err
+    assert not (tmp_path / "cli").exists()
