@@ -635,12 +635,15 @@ def write_result(result: SimResult, out_dir, name: str) -> dict:
     """Write ``NAME_data.hdf5``, ``NAME_gt.hdf5`` and ``NAME_calib/`` under ``out_dir``; returns the paths.
 
     The three are written into a temporary folder of ``out_dir`` and moved into place together at the end,
-    so an interrupted or failed write leaves the earlier files (or none) and no part of a new sequence."""
+    so an interrupted or failed write leaves the earlier files (or none) and no part of a new sequence. As
+    :mod:`cmax.atomic` writes a file, each file is flushed to the disk before its move (the HDF5 writers' and
+    the calibration's atomic writes) and ``out_dir`` after the moves, so that after a power loss it holds the
+    earlier sequence or the new one."""
     import shutil
     import tempfile
 
     from cmax import interrupts
-    from cmax.atomic import remove_stale_temps, require_free, temp_prefix
+    from cmax.atomic import fsync_path, remove_stale_temps, require_free, temp_prefix
 
     final = Path(out_dir)
     final.mkdir(parents=True, exist_ok=True)
@@ -675,6 +678,7 @@ def write_result(result: SimResult, out_dir, name: str) -> dict:
                 for k, earlier in aside.items():
                     os.replace(earlier, targets[k])
                 raise
+            fsync_path(final, folder=True)  # the moves reach the disk (cmax.atomic.commit_temp's rule)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     calib = targets["calib_dir"]

@@ -553,3 +553,34 @@ def test_a_simulation_in_which_no_event_fires_writes_nothing(tmp_path, capsys):
     err = capsys.readouterr().err
     assert rc == 2 and "cameras fired no event" in err and "Traceback" not in err, err
     assert not (tmp_path / "cli").exists()
+
+
+@pytest.mark.skipif(not hasattr(os, "O_DIRECTORY"), reason="no folder can be flushed here (cmax.atomic.fsync_path)")
+def test_the_written_sequence_is_flushed_to_the_disk(tmp_path, monkeypatch):
+    """The HDF5 files (and the calibration) are flushed before they are moved into place, and the output folder
+    after the moves, as cmax.atomic's writes are: after a power loss the folder holds a whole sequence."""
+    from eval.simulator.simulate import write_result
+
+    mem = run_simulation("rotation", 0.05, seed=0, config=SimConfig(camera_scale=0.1, progress=False))
+    out = tmp_path / "out"
+    names = ("s_data.hdf5", "s_gt.hdf5", "s_calib")
+    synced = []  # (device, inode) of each file or folder flushed, and whether the three were in place then
+    real_fsync = os.fsync
+
+    def fsync(fd):
+        st = os.fstat(fd)
+        synced.append(((st.st_dev, st.st_ino), all((out / n).exists() for n in names)))
+        real_fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    paths = write_result(mem, out, "s")
+    monkeypatch.undo()
+
+    def inode(path):
+        st = os.stat(path)
+        return st.st_dev, st.st_ino
+
+    flushed = {key for key, _ in synced}
+    for path in (paths["data"], paths["gt"], paths["camchain"], *paths["rectification_maps"], paths["calib_dir"]):
+        assert inode(path) in flushed, path
+    assert (inode(out), True) in synced  # the folder, once the three are in it
