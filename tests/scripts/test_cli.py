@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import subprocess
@@ -433,7 +434,11 @@ def _float32_npz(tmp_path):
 )
 def test_bad_input_one_line_status_2(tmp_path, capsys, make, extra, message):
     src = make(tmp_path)
-    rc, stdout, err = _run(capsys, src, "--out", tmp_path / "out.h5", *extra)
+    # _frames_later moves the frame times, not their stored event indices: the reader warns of those first
+    warns = (pytest.warns(UserWarning, match="image_raw_event_inds: frame 0: index -1 is not the last event before")
+             if make is _frames_later else contextlib.nullcontext())
+    with warns:
+        rc, stdout, err = _run(capsys, src, "--out", tmp_path / "out.h5", *extra)
     assert rc == 2
     lines = err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("cmax: error: "), err
