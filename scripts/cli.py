@@ -1156,7 +1156,8 @@ def _add_simulate(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, default=4.0, metavar="S", help="seconds (default 4)")
     p.add_argument("--seed", type=int, default=0, metavar="K", help="random seed (default 0)")
     p.add_argument("--camera-scale", type=float, default=1.0, metavar="F",
-                   help="scale of the cameras' resolution and intrinsics (default 1: the DAVIS 346's 346 x 260)")
+                   help="scale of the cameras' resolution and intrinsics (default 1: the DAVIS 346's 346 x 260; "
+                        "up to 4, and no smaller than a camera of 16 px on a side)")
     p.add_argument("--lens", choices=("pinhole", "mvsec"), default="pinhole",  # eval.simulator.lens.LENSES
                    help="pinhole (default): rectified cameras, no distortion; mvsec: MVSEC's fisheye lenses on both "
                         "cameras, the events, frames, GT flow and depth_image_raw on the raw grid, the lenses' "
