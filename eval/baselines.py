@@ -106,6 +106,16 @@ def save_training_statistics(stats: TrainingStatistics, path, train_gt: Sequence
     return write_text_atomic(path, training_statistics_json(stats, train_gt))
 
 
+def _count(value) -> int:
+    """A count of a statistics file as an int: a whole number >= 1 (an integral float is taken as one), else
+    ValueError (int() truncated 2.5 pixels to 2 and took the text "9" or a negative count, silently)."""
+    if isinstance(value, float) and value.is_integer():
+        value = int(value)
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"not a count: {value!r}")
+    return value
+
+
 def load_training_statistics(path) -> TrainingStatistics:
     """The :class:`TrainingStatistics` of a JSON file of :func:`save_training_statistics` (MvsecGTError
     naming the file and the key when it is unreadable or incomplete)."""
@@ -118,12 +128,13 @@ def load_training_statistics(path) -> TrainingStatistics:
         if not isinstance(doc, dict) or key not in doc:
             raise MvsecGTError(f"{path}: {key}: missing key (training statistics)")
     values = {}
-    for key, convert in (("mean_depth_m", float), ("mean_velocity_m_per_s", lambda v: np.asarray(v, np.float64)),
-                         ("n_depth_pixels", int), ("n_pose_pairs", int)):
+    count = "a positive whole number (a count)"
+    for key, convert, what in (("mean_depth_m", float, "a number"),
+                               ("mean_velocity_m_per_s", lambda v: np.asarray(v, np.float64), "3 numbers"),
+                               ("n_depth_pixels", _count, count), ("n_pose_pairs", _count, count)):
         try:
             values[key] = convert(doc[key])
         except (TypeError, ValueError) as exc:  # (a string, null, a list of strings ...)
-            what = "3 numbers" if key == "mean_velocity_m_per_s" else "a number"
             raise MvsecGTError(f"{path}: {key}: {doc[key]!r} is not {what} (training statistics)") from exc
     vel, depth = values["mean_velocity_m_per_s"], values["mean_depth_m"]
     if vel.shape != (3,) or not np.all(np.isfinite(vel)) or not (np.isfinite(depth) and depth > 0):

@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import re
 
 import numpy as np
 import pytest
@@ -9,7 +10,7 @@ import pytest
 from cmax.camera import PinholeCamera
 from cmax.motion_models import rigid_flow_dense
 from cmax.result_file import SolveResult, read_result, write_result
-from eval.baselines import egodepth_baseline, training_statistics
+from eval.baselines import egodepth_baseline, load_training_statistics, training_statistics
 from eval.mvsec_gt import MvsecGT, MvsecGTError, write_mvsec_gt
 from scripts.cli import main
 
@@ -202,3 +203,18 @@ def test_a_gt_file_given_twice_is_refused(tmp_path):
     (tmp_path / "sub").mkdir()
     with pytest.raises(MvsecGTError, match=rf"given twice \(as {a}\)"):
         training_statistics([a, other])
+
+
+def test_a_count_of_the_statistics_file_that_is_not_a_whole_number_is_named(tmp_path):
+    """A count of 2.5 was truncated to 2, the text "9" and a negative count taken, silently (int() of each)."""
+    path = tmp_path / "stats.json"
+    good = {"mean_depth_m": 5.0, "mean_velocity_m_per_s": [0.1, 0.0, 1.0], "n_depth_pixels": 9, "n_pose_pairs": 3}
+    for key in ("n_depth_pixels", "n_pose_pairs"):
+        for bad in (2.5, "9", -3, 0, True, None, float("nan")):
+            path.write_text(json.dumps({**good, key: bad}))
+            with pytest.raises(MvsecGTError, match=rf"stats\.json: {key}: {re.escape(repr(bad))} is not a positive "
+                                                   r"whole number \(a count\) \(training statistics\)"):
+                load_training_statistics(path)
+    path.write_text(json.dumps({**good, "n_pose_pairs": 3.0}))  # (an integral float is a count)
+    stats = load_training_statistics(path)
+    assert (stats.n_depth_pixels, stats.n_pose_pairs) == (9, 3) and type(stats.n_pose_pairs) is int
