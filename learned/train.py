@@ -589,7 +589,7 @@ def checkpoint_value_error(path, field: str, value, why: str) -> CheckpointError
 def _check_checkpoint_values(path: Path, ckpt: dict) -> None:
     """The entries prediction and resume read as numbers, of the types :func:`train` writes (a ``step`` of
     None or text, a ``crop`` of one integer, a ``num_events`` of text gave a TypeError traceback or int()'s
-    bare words)."""
+    bare words), and the integer fields of ``arch`` that both networks are built from."""
     if not _is_count(ckpt["step"], 0):
         raise checkpoint_value_error(path, "'step'", ckpt["step"], "must be a non-negative integer (the optimiser "
                                      "steps it was trained for)")
@@ -601,6 +601,17 @@ def _check_checkpoint_values(path: Path, ckpt: dict) -> None:
     if not isinstance(crop, (list, tuple)) or len(crop) != 2 or not all(_is_count(c, 1) and c % 16 == 0 for c in crop):
         raise checkpoint_value_error(path, "config 'crop'", crop, "must be [H, W], two positive integers, multiples of "
                                      "16 (the network's input)")
+    # the network is rebuilt from these: int() took a num_bins of 9.5 as 9 (and the text "9" as 9), silently
+    arch = ckpt["arch"]
+    for key, ok, why in (
+            ("num_bins", lambda v: _is_count(v, 2), "must be an integer >= 2 (the time bins of the input volume)"),
+            ("base_channels", lambda v: _is_count(v, 2) and v % 2 == 0,
+             "must be an even integer >= 2 (the channels of the first layer)"),
+            ("num_residual", lambda v: _is_count(v, 0) and v <= MAX_RESIDUAL,
+             f"must be an integer in [0, {MAX_RESIDUAL}] (the residual blocks)")):
+        value = arch.get(key, "<missing>")
+        if not ok(value):
+            raise checkpoint_value_error(path, f"arch {key!r}", value, why)
 
 
 def model_from_checkpoint(ckpt: dict, path: str | os.PathLike = "checkpoint", builder=None) -> FlowNet:

@@ -247,7 +247,8 @@ def test_hand_edited_training_cameras_are_named_with_their_file_and_field(traine
              r"cameras left 'sensor_size' = 5: must be \[H, W\]"),
             ({**ckpt, "config": {**ckpt["config"], "rectify": "no"}},
              r"config 'rectify' = 'no': must be true or false"),
-            ({**ckpt, "step": None}, r"'step' = None: must be a non-negative integer")):
+            ({**ckpt, "step": None}, r"'step' = None: must be a non-negative integer"),
+            ({**ckpt, "arch": {**ckpt["arch"], "num_bins": 9.5}}, r"arch 'num_bins' = 9.5: must be an integer >= 2")):
         torch.save(edited, path)
         message = rf"edited.pt: checkpoint's {why}.* \(a hand-edited or damaged checkpoint"
         with pytest.raises(CheckpointError, match=message):

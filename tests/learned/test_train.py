@@ -517,6 +517,35 @@ def test_a_hand_edited_checkpoint_entry_is_named_with_its_file_and_field(straigh
         train(dataclasses.replace(CFG, steps=7), sim_file, copy, resume=True, progress=False)
 
 
+def test_a_hand_edited_arch_field_is_named_not_rounded(straight, sim_file, tmp_path, capsys):
+    """The network was rebuilt with int() of the checkpoint's arch: a num_bins of 5.5 (or the text "5") built the
+    5-bin network and predicted without a word; an odd base_channels gave the network's own words."""
+    from learned.predict import predict
+    from scripts.cli import main
+
+    _, run = straight
+    ckpt = load_checkpoint(run / "checkpoint.pt")
+    path = tmp_path / "edited.pt"
+    cases = [("num_bins", 5.5, r"'num_bins' = 5.5: must be an integer >= 2 \(the time bins"),
+             ("num_bins", "5", r"'num_bins' = '5': must be an integer >= 2"),
+             ("num_bins", True, r"'num_bins' = True: must be an integer >= 2"),
+             ("num_bins", None, r"'num_bins' = '<missing>': must be an integer >= 2"),
+             ("base_channels", 16.0, r"'base_channels' = 16.0: must be an even integer >= 2"),
+             ("base_channels", 15, r"'base_channels' = 15: must be an even integer >= 2"),
+             ("num_residual", 2.5, r"'num_residual' = 2.5: must be an integer in \[0, 100\]"),
+             ("num_residual", 10 ** 9, r"'num_residual' = 1000000000: must be an integer in \[0, 100\]")]
+    for key, value, why in cases:
+        arch = {k: v for k, v in ckpt["arch"].items() if k != key}
+        torch.save({**ckpt, "arch": arch if value is None else {**arch, key: value}}, path)
+        message = rf"edited.pt: checkpoint's arch {why}.*\(a hand-edited or damaged checkpoint"
+        with pytest.raises(CheckpointError, match=message):
+            predict(path, sim_file, 1, tmp_path / "p.h5", progress=False)
+        assert not (tmp_path / "p.h5").exists()
+    assert main(["predict", "--checkpoint", str(path), "--data", str(sim_file), "--dt", "1", "--out",
+                 str(tmp_path / "p.h5"), "--no-progress"]) == 2
+    assert re.search(r"edited.pt: checkpoint's arch 'num_residual' = 1000000000", capsys.readouterr().err)
+
+
 class _RunsCode:
     """A pickled object that runs a command as it is loaded (what a plain pickle of a checkpoint allows)."""
 
