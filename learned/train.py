@@ -166,6 +166,10 @@ MAX_RESIDUAL = 100
 #: loss's canvas): a setting past it (a num_bins or canvas_margin_px of 2**60) is named, not left to torch's
 #: allocation error, or the loss kernel's integer overflow, that named no setting.
 MAX_BATCH_TENSOR_BYTES = 16 << 30
+#: The most optimiser steps a config may ask for, far past any run: 10**9 steps take 17 years at the 0.55 s a step
+#: measured on the 2 cores here, still 4 months at 10 ms a step, and the summary keeps every step's loss in memory
+#: (32 bytes a step, measured: 32 GB). A typo of extra zeros is named, not trained on until the memory runs out.
+MAX_STEPS = 10 ** 9
 
 
 def _paths(value) -> tuple[str, ...]:
@@ -290,6 +294,8 @@ class TrainConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 bad(name, "must be a positive integer")
+        if self.steps > MAX_STEPS:
+            bad("steps", f"must be at most {MAX_STEPS} (optimiser steps; the default is 10000)")
         if self.num_events < 2:
             bad("num_events", "must be >= 2")
         if self.num_bins < 2:

@@ -670,6 +670,10 @@ def test_absurd_sizes_are_named_with_their_bound(tmp_path, capsys):
         ("num_residual = 1000000000", r"TrainConfig.num_residual = 1000000000: must be at most 100"),
     ])
     assert (TrainConfig(num_workers=256).num_workers, TrainConfig(num_residual=100).num_residual) == (256, 100)
+    # (steps = 10**12 trained on, with every step's loss kept in memory, until stopped by hand or out of memory)
+    _assert_refused(path, [("steps = 1000000000000", r"TrainConfig.steps = 1000000000000: must be at most 1000000000 "
+                                                     r"\(optimiser steps")])
+    assert TrainConfig(steps=10 ** 9).steps == 10 ** 9
     ok = TrainConfig(threads=1024, num_bins=900, canvas_margin_px=1000)  # generous: far past any sensible run
     assert (ok.threads, ok.num_bins, ok.canvas_margin_px) == (1024, 900, 1000)
     with pytest.raises(ValueError, match="EgoDepthConfig.num_bins = 10000000"):
@@ -679,6 +683,9 @@ def test_absurd_sizes_are_named_with_their_bound(tmp_path, capsys):
     assert main(["train", "--data", str(path), "--out", str(tmp_path / "run"), "--threads", "100000",
                  "--no-progress"]) == 2
     assert "TrainConfig.threads = 100000: must be at most 1024" in capsys.readouterr().err
+    assert main(["train", "--data", str(path), "--out", str(tmp_path / "run"), "--steps", str(10 ** 10),
+                 "--no-progress"]) == 2
+    assert "TrainConfig.steps = 10000000000: must be at most 1000000000" in capsys.readouterr().err
     assert not (tmp_path / "run").exists()
 
 
