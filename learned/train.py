@@ -931,6 +931,8 @@ def train(config: TrainConfig, data_files: str | os.PathLike | Sequence[str | os
             was read (a NaN time, a coordinate outside the sensor: the file, rows and problem named).
         ValueError / FileNotFoundError: bad config or data (from the dataset; each file's events are checked
             at evenly spaced rows as it is opened, :func:`learned.dataset.check_event_sample`).
+        MemoryError: the GPU ran out of memory in a training step (its cause torch.cuda.OutOfMemoryError; the
+            step, device and batch_size named, the last good checkpoint kept).
     """
     if not isinstance(config, TrainConfig):
         raise TypeError(f"config must be a TrainConfig, got {type(config).__name__}")
@@ -1248,26 +1250,27 @@ def _run_training(config, run_dir: Path, ckpt: dict | None, model: torch.nn.Modu
                 scheduler.step()
                 dataset.set_epoch(epoch)
             t0 = time.perf_counter()
-            try:
-                terms = step_terms(batch)
-            except NonFiniteInputError as exc:  # the network's flow (or a batch) held NaN/inf
-                raise TrainingError(f"step {step + 1}: {exc} on the batch of epoch {epoch}, samples "
-                                    f"{batches.batch(epoch, position)}; stopped, the last good checkpoint is "
-                                    f"kept ({_last_good(ckpt_path)})") from exc
-            loss = terms["loss"]
-            if not bool(torch.isfinite(loss)):
-                samples = batches.batch(epoch, position)
-                raise TrainingError(f"step {step + 1}: the loss is {float(loss.detach())} (non-finite) on the "
-                                    f"batch of epoch {epoch}, samples {samples}; "
-                                    f"stopped, the last good checkpoint is kept ({_last_good(ckpt_path)})")
-            optimiser.zero_grad(set_to_none=True)
-            loss.backward()
-            bad = [n for n, p in model.named_parameters() if p.grad is not None and
-                   not bool(torch.isfinite(p.grad).all())]
-            if bad:
-                raise TrainingError(f"step {step + 1}: non-finite gradient in {bad[:3]}; stopped, the last good "
-                                    f"checkpoint is kept ({_last_good(ckpt_path)})")
-            optimiser.step()
+            with _out_of_device_memory(step + 1, config, ckpt_path):  # (the batch's memory is taken here)
+                try:
+                    terms = step_terms(batch)
+                except NonFiniteInputError as exc:  # the network's flow (or a batch) held NaN/inf
+                    raise TrainingError(f"step {step + 1}: {exc} on the batch of epoch {epoch}, samples "
+                                        f"{batches.batch(epoch, position)}; stopped, the last good checkpoint is "
+                                        f"kept ({_last_good(ckpt_path)})") from exc
+                loss = terms["loss"]
+                if not bool(torch.isfinite(loss)):
+                    samples = batches.batch(epoch, position)
+                    raise TrainingError(f"step {step + 1}: the loss is {float(loss.detach())} (non-finite) on the "
+                                        f"batch of epoch {epoch}, samples {samples}; "
+                                        f"stopped, the last good checkpoint is kept ({_last_good(ckpt_path)})")
+                optimiser.zero_grad(set_to_none=True)
+                loss.backward()
+                bad = [n for n, p in model.named_parameters() if p.grad is not None and
+                       not bool(torch.isfinite(p.grad).all())]
+                if bad:
+                    raise TrainingError(f"step {step + 1}: non-finite gradient in {bad[:3]}; stopped, the last good "
+                                        f"checkpoint is kept ({_last_good(ckpt_path)})")
+                optimiser.step()
             step += 1
             position += 1
             value = float(loss.detach())
@@ -1353,6 +1356,19 @@ def _check_validation_windows(config: TrainConfig) -> None:
         raise ValueError(f"TrainConfig.val_dt = {config.val_dt}: the validation sequence {config.val_data} has "
                          f"{frames} grayscale frames, so no window of val_dt frames (at most {max(frames - 1, 0)} "
                          "there); use a smaller val_dt or a longer sequence (cmax train --val)")
+
+
+@contextmanager
+def _out_of_device_memory(step: int, config, ckpt_path: Path) -> Iterator[None]:
+    """A CUDA out-of-memory error of training step ``step`` as a MemoryError naming the step, the device and the
+    batch size, torch's error its cause: torch's is a RuntimeError, which ``cmax train`` printed as torch's words
+    alone (naming neither the batch size nor what was kept), where a MemoryError gets the command line's advice."""
+    try:
+        yield
+    except torch.cuda.OutOfMemoryError as exc:
+        raise MemoryError(f"step {step}: {config.device} ran out of memory with batch_size {config.batch_size} "
+                          f"({' '.join(str(exc).split())}); a smaller batch_size (or crop) needs less; stopped, the "
+                          f"last good checkpoint is kept ({_last_good(ckpt_path)})") from exc
 
 
 def _last_good(ckpt_path: Path) -> str:

@@ -374,8 +374,8 @@ def train_egodepth(config: EgoDepthConfig, data_files: str | os.PathLike | Seque
     Raises:
         ValueError: no ``config.calib``; a calibration without baseline (naming the file and key);
             unsynchronised or missing right-camera data (naming the file and key).
-        FileExistsError / CheckpointError / TrainingError / RunInUseError: as :func:`learned.train.train` (a
-            flow-network checkpoint in ``run_dir`` is refused by name).
+        FileExistsError / CheckpointError / TrainingError / RunInUseError / MemoryError: as
+            :func:`learned.train.train` (a flow-network checkpoint in ``run_dir`` is refused by name).
     """
     if not isinstance(config, EgoDepthConfig):
         raise TypeError(f"config must be an EgoDepthConfig, got {type(config).__name__}")

@@ -125,6 +125,55 @@ def test_nan_stops_keeps_last_good_checkpoint_and_resume_recovers(straight, sim_
     assert _same_weights(run / "checkpoint.pt", tmp_path / "checkpoint.pt")
 
 
+def test_a_cuda_out_of_memory_step_is_named_with_its_batch_size_and_what_was_kept(straight, sim_file, tmp_path,
+                                                                                  monkeypatch, capsys):
+    """torch's CUDA out-of-memory error is a RuntimeError: cmax train printed torch's words alone, without the advice
+    a MemoryError gets (a smaller batch, what was kept); in the forward or the backward pass it is now a MemoryError
+    naming the step, the device and batch_size, torch's error its cause."""
+    from scripts.cli import main
+
+    _, run = straight
+    words = "CUDA out of memory. Tried to allocate 2.00 GiB. GPU 0 has a total capacity of 79.19 GiB"
+
+    real = train_mod._loss_fn
+
+    def forward(flows, batch, config, step=0):
+        raise torch.cuda.OutOfMemoryError(words)
+
+    class OutOfMemoryBackward(torch.autograd.Function):
+        @staticmethod
+        def forward(ctx, x):
+            return x.clone()
+
+        @staticmethod
+        def backward(ctx, grad):
+            raise torch.cuda.OutOfMemoryError(words)
+
+    def backward(flows, batch, config, step=0):
+        out = real(flows, batch, config, step)
+        return {**out, "loss": OutOfMemoryBackward.apply(out["loss"])}
+
+    copy = tmp_path / "run"
+    shutil.copytree(run, copy)
+    message = (r"step 7: cpu ran out of memory with batch_size 2 \(CUDA out of memory\. Tried to allocate 2\.00 GiB\. "
+               r".*\); a smaller batch_size \(or crop\) needs less; stopped, the last good checkpoint is kept \(.*"
+               r"checkpoint.pt, step 6\)")
+    for where in ("forward", "backward"):
+        with monkeypatch.context() as m:
+            m.setattr(train_mod, "_loss_fn", forward if where == "forward" else backward)
+            with pytest.raises(MemoryError, match=message) as e:
+                train(dataclasses.replace(CFG, steps=7), sim_file, copy, resume=True, progress=False)
+            assert isinstance(e.value.__cause__, torch.cuda.OutOfMemoryError), where
+            assert main(["train", "--data", str(sim_file), "--out", str(copy), "--resume", "--steps", "7",
+                         "--no-progress"]) == 2
+        err = capsys.readouterr().err
+        assert re.search(r"^cmax: error: out of memory \(" + message + r"\); the run's last checkpoint is kept, run "
+                         r"again with --resume .*a smaller batch_size or num_events is a new run", err, re.M), err
+        assert "Traceback" not in err
+        assert load_checkpoint(copy / "checkpoint.pt")["step"] == 6
+        assert _rows(copy / "metrics.csv") == _rows(run / "metrics.csv")[:7]  # (no row of the failed step)
+
+
 def test_a_nan_flow_stops_the_run_naming_the_step(sim_file, tmp_path, monkeypatch):
     """A diverged network's NaN flow: the loss op refuses it (it would drop those events silently), and the
     run stops as on a NaN loss, naming the step, with the last good checkpoint kept."""
