@@ -468,7 +468,7 @@ def read_result(path: str | os.PathLike, load_flow: bool = True, extras=None) ->
             if f["status"].shape != (k,):
                 raise ResultFileError(f"{path}: status has shape {f['status'].shape}, expected ({k},)")
             if h5py.check_string_dtype(f["status"].dtype) is None:
-                raise ResultFileError(f"{path}: status must hold strings (variable-length bytes), got "
+                raise ResultFileError(f"{path}: status must hold strings (variable-length UTF-8), got "
                                       f"{f['status'].dtype}")
             status = tuple(str(s) for s in f["status"].asstr()[()]) if k else ()
             if "attrs_json" in f.attrs:

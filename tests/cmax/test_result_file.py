@@ -269,7 +269,7 @@ def test_inconsistent_number_of_windows_is_named(tmp_path):
     (lambda f: f.attrs.__setitem__("attrs_json", "[1, 2]"),
      "attribute attrs_json must be a JSON object, got a JSON list"),
     (lambda f: (f.__delitem__("status"), f.create_dataset("status", data=np.arange(K))),
-     "status must hold strings (variable-length bytes), got int64"),
+     "status must hold strings (variable-length UTF-8), got int64"),
     (lambda f: (f.__delitem__("seconds"), f.create_dataset("seconds", data=np.array([b"x"] * K))),
      "seconds must hold float64 numbers, got |S1"),
     (lambda f: (f.__delitem__("flow_px_per_s"), f.create_dataset("flow_px_per_s", data=np.full((K, 2, H, W), b"x"))),
