@@ -3,11 +3,11 @@
 Recognised: event files (``.npz`` with t, x, y, p), MVSEC data files (``davis/<camera>/events``), MVSEC
 ground-truth files (``davis/left/`` depth, flow, pose), result files (``cmax solve`` / ``predict`` /
 ``baseline``; their settings with values), checkpoints (``cmax train``, either network), calibration
-folders (a ``camchain*.yaml``), evaluation folders (``metrics.json``), training runs (``checkpoint.pt``),
-the part files of an unfinished solve / predict (``RESULT.h5.parts``) or evaluation (``.evaluate_parts``)
-and folders of sequences (``*_data.hdf5``). :func:`describe` returns the facts as a JSON-able dict,
-:func:`format_info` as lines for a person. The command goes on past a path it cannot describe (said on
-stderr) and then exits with status 2.
+folders (a ``camchain*.yaml``; an IMU noise yaml beside it is named), evaluation folders (``metrics.json``),
+training runs (``checkpoint.pt``), the part files of an unfinished solve / predict (``RESULT.h5.parts``) or
+evaluation (``.evaluate_parts``) and folders of sequences (``*_data.hdf5``). :func:`describe` returns the
+facts as a JSON-able dict, :func:`format_info` as lines for a person. The command goes on past a path it
+cannot describe (said on stderr) and then exits with status 2.
 """
 
 from __future__ import annotations
@@ -226,7 +226,10 @@ def _calibration(path: Path) -> dict:
         cams[name] = entry
     folder = camchain.parent
     maps = [name for name in ("left_x", "left_y", "right_x", "right_y") if any(folder.glob(f"*{name}_map.txt"))]
-    return {"kind": "calibration", "camchain": str(camchain), "cameras": cams, "rectification_maps": maps}
+    # the IMU noise yaml beside the camchain (the simulator's imu-NAME.yaml): named, its figures by cmax info FILE
+    imu = sorted(p.name for p in folder.glob("*.yaml") if p != camchain and _imu_yaml(p) is not None)
+    return {"kind": "calibration", "camchain": str(camchain), "cameras": cams, "rectification_maps": maps,
+            "imu_noise": imu}
 
 
 def _evaluation(path: Path) -> dict:
@@ -421,8 +424,9 @@ def format_info(facts: dict) -> list[str]:
         return lines
     if kind == "calibration":
         maps = facts["rectification_maps"]
+        imu = facts["imu_noise"]
         lines = [f"{path}: calibration ({facts['camchain']}; rectification maps: "
-                 f"{', '.join(maps) if maps else 'none'})"]
+                 f"{', '.join(maps) if maps else 'none'}" + (f"; IMU noise: {', '.join(imu)}" if imu else "") + ")"]
         for cam, e in facts["cameras"].items():
             w, h = e["resolution_wh"]
             fx, fy, cx, cy = e["intrinsics"]

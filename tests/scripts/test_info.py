@@ -120,6 +120,13 @@ def test_an_imu_that_starts_still(tmp_path, capsys):
     assert rc == 0, err
     assert "imu-s.yaml: IMU noise (Kalibr's imu.yaml)" in out
     assert f"  gyroscope_noise_density: {float(np.deg2rad(0.005))!r}" in out and "  update_rate: 1000.0" in out
+    # and the folder's description names it (an ideal IMU's folder has none)
+    rc, out, err = cli(capsys, still["calib_dir"])
+    assert rc == 0, err
+    assert "rectification maps: left_x, left_y, right_x, right_y; IMU noise: imu-s.yaml)" in out
+    rc, out, err = cli(capsys, "--json", still["calib_dir"], moving["calib_dir"])
+    assert rc == 0, err
+    assert [json.loads(line)["imu_noise"] for line in out.splitlines()] == [["imu-s.yaml"], []]
 
 
 def test_an_imu_with_bad_samples(tmp_path, capsys):
