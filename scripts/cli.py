@@ -200,7 +200,7 @@ def _add_solve(p: argparse.ArgumentParser) -> None:
                    help="with --gyro: the DAVIS whose IMU is read (davis/<gyro-imu>/imu; default the solved "
                         "camera's). Kalibr's camchain-imucam gives every camera's T_cam_imu relative to the one "
                         "IMU it was calibrated with: for --camera right on such a calibration, name that IMU")
-    p.add_argument("--gyro-bias", nargs="+", default=None, metavar="WX WY WZ | auto | still T0 T1",
+    p.add_argument("--gyro-bias", nargs="+", default=None, metavar=_Forms("WX WY WZ | auto | still T0 T1"),
                    help="with --gyro: the gyroscope's bias in rad/s (IMU frame), subtracted (default 0); auto: "
                         f"estimated first, as the median difference between the gyro and the method's own "
                         f"solve of the angular velocity on {GYRO_BIAS_WINDOWS} windows spread over the run; "
@@ -1702,13 +1702,27 @@ COMMANDS = [
 """``(name, one-line help, add_arguments(parser), run(args) -> exit status)`` of each subcommand."""
 
 
+class _Forms(str):
+    """The metavar of an ``nargs="+"`` option that takes one of a few forms (``--gyro-bias``'s ``WX WY WZ |
+    auto | still T0 T1``): the help prints it once, as it is (argparse's own ``M [M ...]`` would repeat it)."""
+
+
+class _HelpFormatter(argparse.HelpFormatter):
+    """argparse's help, with a :class:`_Forms` metavar printed once."""
+
+    def _format_args(self, action, default_metavar):
+        if isinstance(action.metavar, _Forms):
+            return str(action.metavar)
+        return super()._format_args(action, default_metavar)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``cmax`` argument parser with one subparser per entry of :data:`COMMANDS`."""
     parser = argparse.ArgumentParser(prog="cmax", description="Motion estimation from event cameras by "
                                      "motion compensation (contrast maximisation).")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", title="commands")
     for name, help_text, add_arguments, run in COMMANDS:
-        p = sub.add_parser(name, help=help_text, description=help_text)
+        p = sub.add_parser(name, help=help_text, description=help_text, formatter_class=_HelpFormatter)
         add_arguments(p)
         p.set_defaults(run=run)
     return parser

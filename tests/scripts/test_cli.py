@@ -120,6 +120,31 @@ def test_help_lists_solve(capsys):
         assert flag in out
 
 
+def _help(capsys, monkeypatch, *command) -> str:
+    monkeypatch.setenv("COLUMNS", "200")  # argparse wraps to the terminal's width
+    with pytest.raises(SystemExit) as exc:
+        main([*command, "--help"])
+    assert exc.value.code == 0
+    return capsys.readouterr().out
+
+
+def test_gyro_bias_help_names_its_forms_once(capsys, monkeypatch):
+    """``--gyro-bias`` (nargs="+") reads ``WX WY WZ | auto | still T0 T1`` in the usage line and its help entry,
+    not argparse's ``M [M ...]`` with the forms twice; the parser takes the same values as before."""
+    from scripts.cli import build_parser
+
+    out = _help(capsys, monkeypatch, "solve")
+    assert "[--gyro-bias WX WY WZ | auto | still T0 T1] " in out.split("\n\n")[0]
+    assert "  --gyro-bias WX WY WZ | auto | still T0 T1\n" in out
+    assert out.count("WX WY WZ | auto | still T0 T1") == 2
+    for values in (["0.1", "0", "-0.2"], ["auto"], ["still", "0", "0.25"], ["0.1"]):  # (checked when run)
+        args = build_parser().parse_args(["solve", "e.npz", "--out", "r.h5", "--gyro-bias", *values])
+        assert args.gyro_bias == values
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["solve", "e.npz", "--out", "r.h5", "--gyro-bias"])
+    assert "--gyro-bias: expected at least one argument" in capsys.readouterr().err
+
+
 def test_warnings_print_as_one_line(tmp_path, capsys, monkeypatch):
     """A warning raised under a command prints as ``cmax: warning: ...``, without Python's source line; the
     default format is restored afterwards."""
