@@ -1149,9 +1149,11 @@ def _refuse_existing(paths, overwrite: bool, command: str) -> None:
 
 
 def _add_simulate(p: argparse.ArgumentParser) -> None:
-    p.add_argument("scene", metavar="SCENE", nargs="?", help="scene name (cmax simulate --list)")
+    # SCENE and --out are optional for --list only (_run_simulate refuses a run without them)
+    p.add_argument("scene", metavar="SCENE", nargs="?", help="scene name (cmax simulate --list); required unless "
+                   "--list")
     p.add_argument("--out", default=None, metavar="DIR", help="output folder (NAME_data.hdf5, NAME_gt.hdf5, "
-                   "NAME_calib/)")
+                   "NAME_calib/); required unless --list")
     p.add_argument("--name", default=None, metavar="N", help="sequence name (default sim_<scene>_s<seed>)")
     p.add_argument("--duration", type=float, default=4.0, metavar="S", help="seconds (default 4)")
     p.add_argument("--seed", type=int, default=0, metavar="K", help="random seed (default 0)")

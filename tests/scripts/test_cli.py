@@ -145,6 +145,15 @@ def test_gyro_bias_help_names_its_forms_once(capsys, monkeypatch):
     assert "--gyro-bias: expected at least one argument" in capsys.readouterr().err
 
 
+def test_simulate_help_says_scene_and_out_are_required_unless_list(capsys, monkeypatch):
+    """argparse prints ``[SCENE]`` and ``[--out DIR]`` (optional for --list): their help says a run needs them."""
+    out = _help(capsys, monkeypatch, "simulate")
+    assert re.search(r"\n  SCENE +scene name \(cmax simulate --list\); required unless --list\n", out), out
+    assert re.search(r"\n  --out DIR +output folder \(.*\); required unless --list\n", out), out
+    assert main(["simulate", "rotation"]) == 2 and "--out DIR is required" in capsys.readouterr().err
+    assert main(["simulate", "--out", "x"]) == 2 and "SCENE is required" in capsys.readouterr().err
+
+
 def test_warnings_print_as_one_line(tmp_path, capsys, monkeypatch):
     """A warning raised under a command prints as ``cmax: warning: ...``, without Python's source line; the
     default format is restored afterwards."""
