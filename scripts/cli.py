@@ -123,7 +123,8 @@ def _add_solve(p: argparse.ArgumentParser) -> None:
                    help="solve a window holding fewer than N events on the N events centred on it "
                         "(the flow in px/s is then estimated over that longer time); default 0: off")
     p.add_argument("--sensor-size", type=int, nargs=2, default=None, metavar=("H", "W"),
-                   help="sensor height and width; checked against the file")
+                   help="sensor height and width: an .npz's (default: the file's sensor_size or height and width, "
+                        "else its largest coordinates, with a note); checked against an MVSEC file's own")
     p.add_argument("--time-unit", choices=tuple(TIME_UNITS), default=None,
                    help=".npz: the unit of its t (default: integers microseconds, floating-point values seconds; "
                         "times that read as centuries past now in that unit are refused, naming the one they fit)")
@@ -1054,7 +1055,8 @@ def _run_evaluate(args) -> int:
 def _add_tables(p: argparse.ArgumentParser) -> None:
     p.add_argument("dirs", nargs="+", metavar="DIR", help="folders holding metrics.json files (searched "
                    "recursively), or metrics.json files")
-    p.add_argument("--format", choices=("markdown", "latex"), default="markdown", help="default markdown")
+    p.add_argument("--format", choices=("markdown", "latex"), default="markdown",
+                   help="the tables' format: markdown (default) or latex")
     p.add_argument("--published", action="store_true", help="add the published reference rows")
     p.add_argument("--out", default=None, metavar="FILE", help="also write the tables to FILE")
     p.add_argument("--allow-mixed-protocols", action="store_true",

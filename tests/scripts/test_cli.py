@@ -154,6 +154,17 @@ def test_simulate_help_says_scene_and_out_are_required_unless_list(capsys, monke
     assert main(["simulate", "--out", "x"]) == 2 and "SCENE is required" in capsys.readouterr().err
 
 
+def test_help_says_the_defaults_the_readme_states(capsys, monkeypatch):
+    """``solve --sensor-size``: an .npz's size defaults to the file's entry, else its largest coordinates (the
+    README's rule); ``tables --format``: the help says what the option is, not only its default."""
+    out = _help(capsys, monkeypatch, "solve")
+    assert re.search(r"\n  --sensor-size H W +sensor height and width: an \.npz's \(default: the file's sensor_size "
+                     r"or height and width, else its largest coordinates, with a note\); checked against an MVSEC "
+                     r"file's own\n", out), out
+    out = _help(capsys, monkeypatch, "tables")
+    assert re.search(r"\n  --format \{markdown,latex\}\s+the tables' format: markdown \(default\) or latex\n", out), out
+
+
 def test_warnings_print_as_one_line(tmp_path, capsys, monkeypatch):
     """A warning raised under a command prints as ``cmax: warning: ...``, without Python's source line; the
     default format is restored afterwards."""
