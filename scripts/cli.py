@@ -1693,9 +1693,10 @@ COMMANDS = [
      _run_evaluate),
     ("tables", "the paper's result tables from evaluation folders", _add_tables, _run_tables),
     ("simulate", "simulate a scene with exact ground truth, in MVSEC layout", _add_simulate, _run_simulate),
-    ("train", "train the flow network without labels (checkpoints, metrics.csv, --resume)", _add_train, _run_train),
-    ("predict", "flow of a trained network on the frame windows of an MVSEC file (a result file)", _add_predict,
-     _run_predict),
+    ("train", "train the flow network (or --model egodepth) without labels (checkpoints, metrics.csv, --resume)",
+     _add_train, _run_train),
+    ("predict", "flow (or egomotion and depth) of a trained network on an MVSEC file's frame windows (a result "
+     "file)", _add_predict, _run_predict),
     ("baseline", "constant-depth / zero-rotation / mean-translation baseline on a result's windows",
      _add_baseline, _run_baseline),
     ("trajectory", "trajectories from concatenated window poses (GT and egomotion results) in one figure",
