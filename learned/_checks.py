@@ -4,7 +4,13 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["nonfinite_names"]
+__all__ = ["is_count", "nonfinite_names"]
+
+
+def is_count(value, least: int) -> bool:
+    """``value`` is an integer (not a bool) >= ``least``: a size a network is built from, checked, not passed
+    through int() (which takes 9.5 as 9, and the text "9" as 9)."""
+    return isinstance(value, int) and not isinstance(value, bool) and value >= least
 
 
 def nonfinite_names(pairs) -> list[str]:

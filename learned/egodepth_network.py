@@ -28,7 +28,8 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from .network import WIDTHS, FlowNet
+from ._checks import is_count
+from .network import FlowNet
 
 __all__ = ["EgoDepthNet"]
 
@@ -59,17 +60,14 @@ class EgoDepthNet(FlowNet):
                 raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
         if not 0 < float(init_disparity_fraction) < 1:
             raise ValueError(f"init_disparity_fraction must be in (0, 1), got {init_disparity_fraction}")
-        c = WIDTHS[width] if width in WIDTHS else int(base_channels)
-        pc = 4 * c if pose_channels is None else int(pose_channels)
-        if pc < 1:
-            raise ValueError(f"pose_channels must be >= 1, got {pose_channels}")
+        if pose_channels is not None and not is_count(pose_channels, 1):
+            raise ValueError(f"pose_channels must be an integer >= 1 or None, got {pose_channels!r}")
+        super().__init__(num_bins, base_channels, width=width, num_residual=num_residual, seed=seed)
         self.max_disparity_px = float(max_disparity_px)
         self.init_disparity_fraction = float(init_disparity_fraction)
         self.rotation_scale = float(rotation_scale)
         self.translation_scale = float(translation_scale)
-        self.pose_channels = pc
-        self._pose_built = False
-        super().__init__(num_bins, base_channels, width=width, num_residual=num_residual, seed=seed)
+        self.pose_channels = pc = 4 * self.base_channels if pose_channels is None else pose_channels
         convs = []
         cin = 8 * self.base_channels
         for k in range(_POSE_STAGES):

@@ -30,6 +30,8 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
+from ._checks import is_count
+
 __all__ = ["WIDTHS", "FlowNet", "count_parameters"]
 
 WIDTHS = {"full": 64, "half": 32, "quarter": 16}
@@ -89,16 +91,17 @@ class FlowNet(nn.Module):
             if width not in WIDTHS:
                 raise ValueError(f"width must be one of {sorted(WIDTHS)}, got {width!r}")
             base_channels = WIDTHS[width]
-        if int(num_bins) < 1:
-            raise ValueError(f"num_bins must be >= 1, got {num_bins}")
-        if int(base_channels) < 2 or int(base_channels) % 2:
-            raise ValueError(f"base_channels must be an even number >= 2, got {base_channels}")
-        if int(num_residual) < 0:
-            raise ValueError(f"num_residual must be >= 0, got {num_residual}")
+        # (checked, not passed through int(): a num_bins of 9.5 built the 9-bin network, the text "9" one too)
+        if not is_count(num_bins, 1):
+            raise ValueError(f"num_bins must be an integer >= 1, got {num_bins!r}")
+        if not is_count(base_channels, 2) or base_channels % 2:
+            raise ValueError(f"base_channels must be an even integer >= 2, got {base_channels!r}")
+        if not is_count(num_residual, 0):
+            raise ValueError(f"num_residual must be an integer >= 0, got {num_residual!r}")
         if max_flow_px_per_bin is not None and not float(max_flow_px_per_bin) > 0:
             raise ValueError(f"max_flow_px_per_bin must be > 0 or None, got {max_flow_px_per_bin}")
-        self.num_bins = int(num_bins)
-        self.base_channels = c = int(base_channels)
+        self.num_bins = num_bins
+        self.base_channels = c = base_channels
         self.max_flow_px_per_bin = None if max_flow_px_per_bin is None else float(max_flow_px_per_bin)
         enc = [c, 2 * c, 4 * c, 8 * c]
         self.encoder = nn.ModuleList()
@@ -106,7 +109,7 @@ class FlowNet(nn.Module):
         for cout in enc:
             self.encoder.append(nn.Conv2d(cin, cout, 3, stride=2, padding=1))
             cin = cout
-        self.residual = nn.Sequential(*[_ResidualBlock(8 * c) for _ in range(int(num_residual))])
+        self.residual = nn.Sequential(*[_ResidualBlock(8 * c) for _ in range(num_residual)])
         dec = [4 * c, 2 * c, c, c // 2]
         skips = enc[::-1]  # 8c, 4c, 2c, c: the encoder outputs from coarse to fine
         self.decoder = nn.ModuleList()

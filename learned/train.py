@@ -111,6 +111,7 @@ except ImportError:  # Python 3.10: the tomli backport, if installed
     except ImportError:
         tomllib = None
 
+from ._checks import is_count
 from .dataset import EventWindowDataset, collate_event_windows
 from .losses import flow_loss, teacher_loss
 from .network import WIDTHS, FlowNet
@@ -448,10 +449,10 @@ class TrainConfig:
 
 
 def build_model(arch: dict, seed: int = 0) -> FlowNet:
-    """A :class:`FlowNet` from an architecture dict (:meth:`TrainConfig.architecture`)."""
-    return FlowNet(num_bins=int(arch["num_bins"]), base_channels=int(arch["base_channels"]),
-                   num_residual=int(arch["num_residual"]), max_flow_px_per_bin=arch["max_flow_px_per_bin"],
-                   seed=int(seed))
+    """A :class:`FlowNet` from an architecture dict (:meth:`TrainConfig.architecture`); the sizes as given (a
+    num_bins of 9.5 is refused by the network, not rounded)."""
+    return FlowNet(num_bins=arch["num_bins"], base_channels=arch["base_channels"], num_residual=arch["num_residual"],
+                   max_flow_px_per_bin=arch["max_flow_px_per_bin"], seed=seed)
 
 
 #: Checkpoint formats of the toolkit's networks: format string -> (description, ``--model`` name).
@@ -580,11 +581,6 @@ def read_checkpoint(path: str | os.PathLike, expected_format: str = CHECKPOINT_F
     return ckpt, hashlib.sha256(data).hexdigest()
 
 
-def _is_count(value, least: int) -> bool:
-    """``value`` is an integer (not a bool) >= ``least``."""
-    return isinstance(value, int) and not isinstance(value, bool) and value >= least
-
-
 def checkpoint_value_error(path, field: str, value, why: str) -> CheckpointError:
     """The error for a checkpoint entry of the wrong type or range (a hand-edited or damaged file): ``field``
     as the checkpoint holds it (``'step'``, ``config 'crop'``)."""
@@ -596,24 +592,24 @@ def _check_checkpoint_values(path: Path, ckpt: dict) -> None:
     """The entries prediction and resume read as numbers, of the types :func:`train` writes (a ``step`` of
     None or text, a ``crop`` of one integer, a ``num_events`` of text gave a TypeError traceback or int()'s
     bare words), and the integer fields of ``arch`` that both networks are built from."""
-    if not _is_count(ckpt["step"], 0):
+    if not is_count(ckpt["step"], 0):
         raise checkpoint_value_error(path, "'step'", ckpt["step"], "must be a non-negative integer (the optimiser "
                                      "steps it was trained for)")
     cfg = ckpt["config"]
-    if not _is_count(cfg["num_events"], 2):
+    if not is_count(cfg["num_events"], 2):
         raise checkpoint_value_error(path, "config 'num_events'", cfg["num_events"], "must be an integer >= 2 (the "
                                      "events per training sample)")
     crop = cfg["crop"]
-    if not isinstance(crop, (list, tuple)) or len(crop) != 2 or not all(_is_count(c, 1) and c % 16 == 0 for c in crop):
+    if not isinstance(crop, (list, tuple)) or len(crop) != 2 or not all(is_count(c, 1) and c % 16 == 0 for c in crop):
         raise checkpoint_value_error(path, "config 'crop'", crop, "must be [H, W], two positive integers, multiples of "
                                      "16 (the network's input)")
     # the network is rebuilt from these: int() took a num_bins of 9.5 as 9 (and the text "9" as 9), silently
     arch = ckpt["arch"]
     for key, ok, why in (
-            ("num_bins", lambda v: _is_count(v, 2), "must be an integer >= 2 (the time bins of the input volume)"),
-            ("base_channels", lambda v: _is_count(v, 2) and v % 2 == 0,
+            ("num_bins", lambda v: is_count(v, 2), "must be an integer >= 2 (the time bins of the input volume)"),
+            ("base_channels", lambda v: is_count(v, 2) and v % 2 == 0,
              "must be an even integer >= 2 (the channels of the first layer)"),
-            ("num_residual", lambda v: _is_count(v, 0) and v <= MAX_RESIDUAL,
+            ("num_residual", lambda v: is_count(v, 0) and v <= MAX_RESIDUAL,
              f"must be an integer in [0, {MAX_RESIDUAL}] (the residual blocks)")):
         value = arch.get(key, "<missing>")
         if not ok(value):
@@ -1067,7 +1063,7 @@ def check_resume(run_dir: Path, resume: bool, arch: dict, config, checkpoint_for
         raise CheckpointError(f"cannot resume: {ckpt_path} has no {', '.join(map(repr, missing))} (the training "
                               "state a resume continues from); resume from the run's own checkpoint")
     for key in ("epoch", "position"):  # (a negative one drew other batches than the run's, silently)
-        if not _is_count(ckpt[key], 0):
+        if not is_count(ckpt[key], 0):
             raise checkpoint_value_error(ckpt_path, repr(key), ckpt[key], "must be a non-negative integer (where in "
                                          "the data order the run stopped)")
     if ckpt["arch"] != arch:

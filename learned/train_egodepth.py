@@ -249,11 +249,11 @@ class EgoDepthConfig(TrainConfig):
 
 def build_egodepth_model(arch: dict, seed: int = 0) -> EgoDepthNet:
     """An :class:`EgoDepthNet` from an architecture dict (:meth:`EgoDepthConfig.architecture`)."""
-    return EgoDepthNet(num_bins=int(arch["num_bins"]), base_channels=int(arch["base_channels"]),
-                       num_residual=int(arch["num_residual"]), max_disparity_px=float(arch["max_disparity_px"]),
+    return EgoDepthNet(num_bins=arch["num_bins"], base_channels=arch["base_channels"],
+                       num_residual=arch["num_residual"], max_disparity_px=float(arch["max_disparity_px"]),
                        init_disparity_fraction=float(arch["init_disparity_fraction"]),
                        rotation_scale=float(arch["rotation_scale"]),
-                       translation_scale=float(arch["translation_scale"]), seed=int(seed))
+                       translation_scale=float(arch["translation_scale"]), seed=seed)
 
 
 def load_egodepth_checkpoint(path: str | os.PathLike) -> dict:

@@ -83,3 +83,8 @@ def test_seeded_init_and_bad_arguments():
         EgoDepthNet(5, base_channels=4, max_disparity_px=0)
     with pytest.raises(ValueError, match="multiple of 16"):
         EgoDepthNet(5, base_channels=4)(torch.zeros(1, 5, 20, 32))
+    for bad in (8.5, "8", True, 0):  # (int() took 8.5 as 8)
+        with pytest.raises(ValueError, match=rf"^pose_channels must be an integer >= 1 or None, got {bad!r}$"):
+            EgoDepthNet(5, base_channels=4, pose_channels=bad)
+    assert EgoDepthNet(5, base_channels=4, pose_channels=8).pose[0].out_channels == 8
+    assert EgoDepthNet(5, width="quarter").pose[0].out_channels == 64  # (4 c by default)

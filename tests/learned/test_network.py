@@ -84,3 +84,31 @@ def test_bad_inputs():
         FlowNet(base_channels=3)
     with pytest.raises(ValueError, match="seed"):
         FlowNet(base_channels=4, seed=-1)
+
+
+@pytest.mark.parametrize("name, value", [("num_bins", 9.5), ("num_bins", "9"), ("num_bins", True), ("num_bins", 0),
+                                         ("base_channels", 16.0), ("base_channels", "16"), ("base_channels", 15),
+                                         ("num_residual", 2.5), ("num_residual", False), ("num_residual", -1)])
+def test_a_size_that_is_not_a_whole_number_is_refused_not_rounded(name, value):
+    """The sizes went through int(): FlowNet(num_bins=9.5) built the 9-bin network, the text "9" one too, and
+    build_model (a checkpoint's arch) and build_egodepth_model did the same."""
+    from learned.egodepth_network import EgoDepthNet
+    from learned.train import build_model
+    from learned.train_egodepth import build_egodepth_model
+
+    sizes = {"num_bins": 9, "base_channels": 4, "num_residual": 1, name: value}
+    with pytest.raises(ValueError, match=rf"^{name} must be an (even )?integer >= \d, got {value!r}$"):
+        FlowNet(**sizes)
+    with pytest.raises(ValueError, match=rf"^{name} must be an (even )?integer >= \d, got {value!r}$"):
+        EgoDepthNet(**sizes)
+    with pytest.raises(ValueError, match=rf"^{name} must be"):
+        build_model({**sizes, "max_flow_px_per_bin": None})
+    with pytest.raises(ValueError, match=rf"^{name} must be"):
+        build_egodepth_model({**sizes, "max_disparity_px": 64.0, "init_disparity_fraction": 0.01,
+                              "rotation_scale": 0.01, "translation_scale": 0.1})
+
+
+def test_whole_sizes_build_as_before():
+    net = FlowNet(num_bins=5, base_channels=4, num_residual=0)
+    assert (net.num_bins, net.base_channels, len(net.residual)) == (5, 4, 0)
+    assert FlowNet(5, width="quarter").base_channels == 16
