@@ -28,7 +28,7 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from ._checks import is_count
+from ._checks import is_count, is_number
 from .network import FlowNet
 
 __all__ = ["EgoDepthNet"]
@@ -56,10 +56,10 @@ class EgoDepthNet(FlowNet):
                  seed: int = 0) -> None:
         for name, v in (("max_disparity_px", max_disparity_px), ("rotation_scale", rotation_scale),
                         ("translation_scale", translation_scale)):
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+            if not (is_number(v) and v > 0):  # (a bool was taken as 1)
                 raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
-        if not 0 < float(init_disparity_fraction) < 1:
-            raise ValueError(f"init_disparity_fraction must be in (0, 1), got {init_disparity_fraction}")
+        if not (is_number(init_disparity_fraction) and 0 < init_disparity_fraction < 1):  # (float() took text)
+            raise ValueError(f"init_disparity_fraction must be a number in (0, 1), got {init_disparity_fraction!r}")
         if pose_channels is not None and not is_count(pose_channels, 1):
             raise ValueError(f"pose_channels must be an integer >= 1 or None, got {pose_channels!r}")
         super().__init__(num_bins, base_channels, width=width, num_residual=num_residual, seed=seed)

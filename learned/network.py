@@ -30,7 +30,7 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from ._checks import is_count
+from ._checks import is_count, is_number
 
 __all__ = ["WIDTHS", "FlowNet", "count_parameters"]
 
@@ -98,8 +98,8 @@ class FlowNet(nn.Module):
             raise ValueError(f"base_channels must be an even integer >= 2, got {base_channels!r}")
         if not is_count(num_residual, 0):
             raise ValueError(f"num_residual must be an integer >= 0, got {num_residual!r}")
-        if max_flow_px_per_bin is not None and not float(max_flow_px_per_bin) > 0:
-            raise ValueError(f"max_flow_px_per_bin must be > 0 or None, got {max_flow_px_per_bin}")
+        if max_flow_px_per_bin is not None and not (is_number(max_flow_px_per_bin) and max_flow_px_per_bin > 0):
+            raise ValueError(f"max_flow_px_per_bin must be a finite number > 0 or None, got {max_flow_px_per_bin!r}")
         self.num_bins = num_bins
         self.base_channels = c = base_channels
         self.max_flow_px_per_bin = None if max_flow_px_per_bin is None else float(max_flow_px_per_bin)

@@ -111,7 +111,7 @@ except ImportError:  # Python 3.10: the tomli backport, if installed
     except ImportError:
         tomllib = None
 
-from ._checks import is_count
+from ._checks import is_count, is_number
 from .dataset import EventWindowDataset, collate_event_windows
 from .losses import flow_loss, teacher_loss
 from .network import WIDTHS, FlowNet
@@ -591,7 +591,8 @@ def checkpoint_value_error(path, field: str, value, why: str) -> CheckpointError
 def _check_checkpoint_values(path: Path, ckpt: dict) -> None:
     """The entries prediction and resume read as numbers, of the types :func:`train` writes (a ``step`` of
     None or text, a ``crop`` of one integer, a ``num_events`` of text gave a TypeError traceback or int()'s
-    bare words), and the integer fields of ``arch`` that both networks are built from."""
+    bare words), the integer fields of ``arch`` that both networks are built from, and the flow network's
+    ``max_flow_px_per_bin`` (the egodepth network's number fields: :mod:`learned.train_egodepth`)."""
     if not is_count(ckpt["step"], 0):
         raise checkpoint_value_error(path, "'step'", ckpt["step"], "must be a non-negative integer (the optimiser "
                                      "steps it was trained for)")
@@ -604,13 +605,22 @@ def _check_checkpoint_values(path: Path, ckpt: dict) -> None:
         raise checkpoint_value_error(path, "config 'crop'", crop, "must be [H, W], two positive integers, multiples of "
                                      "16 (the network's input)")
     # the network is rebuilt from these: int() took a num_bins of 9.5 as 9 (and the text "9" as 9), silently
-    arch = ckpt["arch"]
-    for key, ok, why in (
-            ("num_bins", lambda v: is_count(v, 2), "must be an integer >= 2 (the time bins of the input volume)"),
-            ("base_channels", lambda v: is_count(v, 2) and v % 2 == 0,
-             "must be an even integer >= 2 (the channels of the first layer)"),
-            ("num_residual", lambda v: is_count(v, 0) and v <= MAX_RESIDUAL,
-             f"must be an integer in [0, {MAX_RESIDUAL}] (the residual blocks)")):
+    check_arch_fields(path, ckpt["arch"], (
+        ("num_bins", lambda v: is_count(v, 2), "must be an integer >= 2 (the time bins of the input volume)"),
+        ("base_channels", lambda v: is_count(v, 2) and v % 2 == 0,
+         "must be an even integer >= 2 (the channels of the first layer)"),
+        ("num_residual", lambda v: is_count(v, 0) and v <= MAX_RESIDUAL,
+         f"must be an integer in [0, {MAX_RESIDUAL}] (the residual blocks)")))
+    if ckpt["format"] == CHECKPOINT_FORMAT:  # (the flow network's own field; float() took the text "1.5", and True)
+        check_arch_fields(path, ckpt["arch"], (
+            ("max_flow_px_per_bin", lambda v: v is None or (is_number(v) and v > 0),
+             "must be a finite number > 0, or None (a linear flow head)"),))
+
+
+def check_arch_fields(path, arch: dict, checks) -> None:
+    """Each ``(key, ok, why)`` of ``checks``: ``ok(arch[key])`` holds, else :func:`checkpoint_value_error` naming
+    the file and the field (a missing field as ``'<missing>'``)."""
+    for key, ok, why in checks:
         value = arch.get(key, "<missing>")
         if not ok(value):
             raise checkpoint_value_error(path, f"arch {key!r}", value, why)

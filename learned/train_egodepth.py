@@ -95,6 +95,7 @@ import torch
 from cmax.camera import CameraError, PinholeCamera
 from cmax.stereo_sync import SYNC_TOLERANCE_S
 
+from ._checks import is_number
 from .egodepth_loss import STEREO_RESOLUTIONS, disparity_teacher_loss, egodepth_loss, pose_teacher_loss
 from .egodepth_network import EgoDepthNet
 from .network import WIDTHS
@@ -104,6 +105,7 @@ from .train import (
     MAX_BATCH_TENSOR_BYTES,
     CheckpointError,
     TrainConfig,
+    check_arch_fields,
     check_device,
     check_resume,
     checkpoint_value_error,
@@ -250,10 +252,9 @@ class EgoDepthConfig(TrainConfig):
 def build_egodepth_model(arch: dict, seed: int = 0) -> EgoDepthNet:
     """An :class:`EgoDepthNet` from an architecture dict (:meth:`EgoDepthConfig.architecture`)."""
     return EgoDepthNet(num_bins=arch["num_bins"], base_channels=arch["base_channels"],
-                       num_residual=arch["num_residual"], max_disparity_px=float(arch["max_disparity_px"]),
-                       init_disparity_fraction=float(arch["init_disparity_fraction"]),
-                       rotation_scale=float(arch["rotation_scale"]),
-                       translation_scale=float(arch["translation_scale"]), seed=seed)
+                       num_residual=arch["num_residual"], max_disparity_px=arch["max_disparity_px"],
+                       init_disparity_fraction=arch["init_disparity_fraction"],
+                       rotation_scale=arch["rotation_scale"], translation_scale=arch["translation_scale"], seed=seed)
 
 
 def load_egodepth_checkpoint(path: str | os.PathLike) -> dict:
@@ -268,8 +269,22 @@ def read_egodepth_checkpoint(path: str | os.PathLike) -> tuple[dict, str]:
     ckpt, sha256 = read_checkpoint(path, CHECKPOINT_FORMAT)
     if "cameras" not in ckpt:
         raise CheckpointError(f"{path}: checkpoint has no 'cameras'")
+    _check_arch_numbers(path, ckpt["arch"])
     _check_cameras(path, ckpt)
     return ckpt, sha256
+
+
+def _check_arch_numbers(path, arch: dict) -> None:
+    """The number fields of the network's ``arch`` (its integer fields: :func:`learned.train.read_checkpoint`):
+    float() took the text "1.5" as 1.5 and True as 1.0, and a scale of 0 or inf made the outputs 0 or inf."""
+    def positive(v):
+        return is_number(v) and v > 0
+
+    check_arch_fields(path, arch, (
+        ("max_disparity_px", positive, "must be a finite number > 0 (the disparity of a sigmoid of 1, px)"),
+        ("init_disparity_fraction", lambda v: is_number(v) and 0 < v < 1, "must be a number in (0, 1)"),
+        ("rotation_scale", positive, "must be a finite number > 0 (radians per unit of the pose head)"),
+        ("translation_scale", positive, "must be a finite number > 0 (metres per unit of the pose head)")))
 
 
 def _check_cameras(path, ckpt: dict) -> None:
@@ -279,13 +294,10 @@ def _check_cameras(path, ckpt: dict) -> None:
     if not isinstance(cams, dict) or not all(isinstance(cams.get(k), dict) for k in ("left", "right")):
         raise checkpoint_value_error(path, "'cameras'", cams, "must be a table with the tables 'left' and 'right'")
 
-    def number(v):
-        return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-
     for side, keys in (("left", ("fx", "fy", "cx", "cy")), ("right", ("baseline_m",))):
         for key in keys:
             v = cams[side].get(key, "<missing>")
-            if not number(v):
+            if not is_number(v):
                 raise checkpoint_value_error(path, f"cameras {side} {key!r}", v, "must be a finite number")
     size = cams["left"].get("sensor_size", "<missing>")
     if not isinstance(size, (list, tuple)) or len(size) != 2 or not all(

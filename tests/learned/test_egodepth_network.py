@@ -88,3 +88,7 @@ def test_seeded_init_and_bad_arguments():
             EgoDepthNet(5, base_channels=4, pose_channels=bad)
     assert EgoDepthNet(5, base_channels=4, pose_channels=8).pose[0].out_channels == 8
     assert EgoDepthNet(5, width="quarter").pose[0].out_channels == 64  # (4 c by default)
+    for name, bad in (("init_disparity_fraction", "0.5"), ("init_disparity_fraction", float("nan")),
+                      ("rotation_scale", True), ("translation_scale", float("inf")), ("max_disparity_px", "256")):
+        with pytest.raises(ValueError, match=rf"^{name} must be a (finite )?number"):  # (float() took text, True)
+            EgoDepthNet(5, base_channels=4, **{name: bad})

@@ -256,3 +256,37 @@ def test_hand_edited_training_cameras_are_named_with_their_file_and_field(traine
         assert main(["predict", "--model", "egodepth", "--checkpoint", str(path), "--data", str(seq["data"]), "--dt",
                      "1", "--out", str(tmp_path / "p.h5"), "--no-progress"]) == 2
         assert re.search(message, capsys.readouterr().err)
+
+
+def test_a_hand_edited_arch_number_is_named_not_read_with_float(trained, tmp_path, capsys):
+    """The network was rebuilt with float() of the checkpoint's arch: a max_disparity_px of the text "64" or a
+    rotation_scale of true built a network without a word, and a translation_scale of inf gave inf poses."""
+    import re
+
+    import torch
+
+    from learned.train import CheckpointError
+    from learned.train_egodepth import load_egodepth_checkpoint
+
+    seq, ckpt_path = trained
+    ckpt = torch.load(ckpt_path, weights_only=False)
+    path = tmp_path / "edited.pt"
+    for key, value, why in (
+            ("max_disparity_px", "64", r"'max_disparity_px' = '64': must be a finite number > 0 \(the disparity"),
+            ("max_disparity_px", 0.0, r"'max_disparity_px' = 0.0: must be a finite number > 0"),
+            ("max_disparity_px", None, r"'max_disparity_px' = '<missing>': must be a finite number > 0"),
+            ("init_disparity_fraction", "0.01", r"'init_disparity_fraction' = '0.01': must be a number in \(0, 1\)"),
+            ("init_disparity_fraction", 1.0, r"'init_disparity_fraction' = 1.0: must be a number in \(0, 1\)"),
+            ("init_disparity_fraction", float("nan"), r"'init_disparity_fraction' = nan: must be a number in"),
+            ("rotation_scale", True, r"'rotation_scale' = True: must be a finite number > 0 \(radians"),
+            ("rotation_scale", -0.01, r"'rotation_scale' = -0.01: must be a finite number > 0"),
+            ("translation_scale", float("inf"), r"'translation_scale' = inf: must be a finite number > 0 \(metres")):
+        arch = {k: v for k, v in ckpt["arch"].items() if k != key}
+        torch.save({**ckpt, "arch": arch if value is None else {**arch, key: value}}, path)
+        message = rf"edited.pt: checkpoint's arch {why}.* \(a hand-edited or damaged checkpoint"
+        with pytest.raises(CheckpointError, match=message):
+            load_egodepth_checkpoint(path)
+    assert main(["predict", "--model", "egodepth", "--checkpoint", str(path), "--data", str(seq["data"]), "--dt",
+                 "1", "--out", str(tmp_path / "p.h5"), "--no-progress"]) == 2
+    assert re.search(r"edited.pt: checkpoint's arch 'translation_scale' = inf", capsys.readouterr().err)
+    assert not (tmp_path / "p.h5").exists()

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import pytest
 import torch
 
@@ -112,3 +114,12 @@ def test_whole_sizes_build_as_before():
     net = FlowNet(num_bins=5, base_channels=4, num_residual=0)
     assert (net.num_bins, net.base_channels, len(net.residual)) == (5, 4, 0)
     assert FlowNet(5, width="quarter").base_channels == 16
+
+
+@pytest.mark.parametrize("value", ["1.5", True, float("inf"), float("nan"), 0, -1.0])
+def test_max_flow_px_per_bin_is_a_finite_positive_number(value):
+    """It went through float(): the text "1.5" and True were taken, and inf gave NaN flows (inf * tanh(x / inf))."""
+    with pytest.raises(ValueError, match=rf"^max_flow_px_per_bin must be a finite number > 0 or None, got "
+                                         rf"{re.escape(repr(value))}$"):
+        FlowNet(3, base_channels=4, max_flow_px_per_bin=value)
+    assert FlowNet(3, base_channels=4, max_flow_px_per_bin=2).max_flow_px_per_bin == 2.0

@@ -595,6 +595,29 @@ def test_a_hand_edited_arch_field_is_named_not_rounded(straight, sim_file, tmp_p
     assert re.search(r"edited.pt: checkpoint's arch 'num_residual' = 1000000000", capsys.readouterr().err)
 
 
+def test_a_hand_edited_max_flow_px_per_bin_is_named_not_read_with_float(straight, sim_file, tmp_path, capsys):
+    """The flow head's bound went to float(): the text "1.5" or true built a tanh head without a word, and inf gave
+    a NaN flow (inf * tanh(x / inf))."""
+    from scripts.cli import main
+
+    _, run = straight
+    ckpt = load_checkpoint(run / "checkpoint.pt")
+    assert ckpt["arch"]["max_flow_px_per_bin"] is None
+    path = tmp_path / "edited.pt"
+    for value in ("1.5", True, float("inf"), float("nan"), 0, -2.0):
+        torch.save({**ckpt, "arch": {**ckpt["arch"], "max_flow_px_per_bin": value}}, path)
+        with pytest.raises(CheckpointError, match=rf"edited.pt: checkpoint's arch 'max_flow_px_per_bin' = "
+                                                  rf"{re.escape(repr(value))}: must be a finite number > 0, or None "
+                                                  r"\(a linear flow head\) \(a hand-edited or damaged checkpoint"):
+            load_checkpoint(path)
+    assert main(["predict", "--checkpoint", str(path), "--data", str(sim_file), "--dt", "1", "--out",
+                 str(tmp_path / "p.h5"), "--no-progress"]) == 2
+    assert re.search(r"edited.pt: checkpoint's arch 'max_flow_px_per_bin' = -2.0", capsys.readouterr().err)
+    assert not (tmp_path / "p.h5").exists()
+    torch.save({**ckpt, "arch": {**ckpt["arch"], "max_flow_px_per_bin": 4}}, path)  # (a whole number is a number)
+    assert load_checkpoint(path)["arch"]["max_flow_px_per_bin"] == 4
+
+
 class _RunsCode:
     """A pickled object that runs a command as it is loaded (what a plain pickle of a checkpoint allows)."""
 
