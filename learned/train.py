@@ -937,8 +937,9 @@ def train(config: TrainConfig, data_files: str | os.PathLike | Sequence[str | os
             was read (a NaN time, a coordinate outside the sensor: the file, rows and problem named).
         ValueError / FileNotFoundError: bad config or data (from the dataset; each file's events are checked
             at evenly spaced rows as it is opened, :func:`learned.dataset.check_event_sample`).
-        MemoryError: the GPU ran out of memory in a training step (its cause torch.cuda.OutOfMemoryError; the
-            step, device and batch_size named, the last good checkpoint kept).
+        MemoryError: the GPU, or the host's memory, ran out in a training step (its cause
+            torch.cuda.OutOfMemoryError, or the RuntimeError of torch's CPU allocator; the step, device and
+            batch_size named, the last good checkpoint kept).
     """
     if not isinstance(config, TrainConfig):
         raise TypeError(f"config must be a TrainConfig, got {type(config).__name__}")
@@ -1364,15 +1365,30 @@ def _check_validation_windows(config: TrainConfig) -> None:
                          "there); use a smaller val_dt or a longer sequence (cmax train --val)")
 
 
+#: The words of torch's CPU allocator (c10's DefaultCPUAllocator) when a host allocation fails, raised as a plain
+#: RuntimeError: "can't allocate memory" where posix_memalign failed (measured here: "[enforce fail at
+#: alloc_cpu.cpp:127] err == 0. DefaultCPUAllocator: can't allocate memory: you tried to allocate 70368744177664
+#: bytes. Error code 12 (Cannot allocate memory)"), "not enough memory" on Windows.
+_CPU_ALLOCATION_FAILURES = ("DefaultCPUAllocator: can't allocate memory", "DefaultCPUAllocator: not enough memory")
+
+
 @contextmanager
 def _out_of_device_memory(step: int, config, ckpt_path: Path) -> Iterator[None]:
-    """A CUDA out-of-memory error of training step ``step`` as a MemoryError naming the step, the device and the
-    batch size, torch's error its cause: torch's is a RuntimeError, which ``cmax train`` printed as torch's words
-    alone (naming neither the batch size nor what was kept), where a MemoryError gets the command line's advice."""
+    """An out-of-memory error of training step ``step`` as a MemoryError naming the step, the device and the
+    batch size, torch's error its cause: torch's are RuntimeErrors (torch.cuda.OutOfMemoryError on the GPU, a
+    plain RuntimeError in the words of its CPU allocator, :data:`_CPU_ALLOCATION_FAILURES`), which ``cmax train``
+    printed as torch's words alone (naming neither the batch size nor what was kept), where a MemoryError gets the
+    command line's advice. Any other RuntimeError (a TrainingError included) goes on as it was."""
     try:
         yield
-    except torch.cuda.OutOfMemoryError as exc:
-        raise MemoryError(f"step {step}: {config.device} ran out of memory with batch_size {config.batch_size} "
+    except RuntimeError as exc:
+        if isinstance(exc, torch.cuda.OutOfMemoryError):
+            where = config.device
+        elif type(exc) is RuntimeError and any(words in str(exc) for words in _CPU_ALLOCATION_FAILURES):
+            where = "cpu"  # (the host's memory, whatever the device)
+        else:
+            raise
+        raise MemoryError(f"step {step}: {where} ran out of memory with batch_size {config.batch_size} "
                           f"({' '.join(str(exc).split())}); a smaller batch_size (or crop) needs less; stopped, the "
                           f"last good checkpoint is kept ({_last_good(ckpt_path)})") from exc
 

@@ -174,6 +174,71 @@ def test_a_cuda_out_of_memory_step_is_named_with_its_batch_size_and_what_was_kep
         assert _rows(copy / "metrics.csv") == _rows(run / "metrics.csv")[:7]  # (no row of the failed step)
 
 
+def test_a_cpu_allocation_failure_in_a_step_is_a_memory_error_and_other_runtime_errors_are_not(
+        straight, sim_file, tmp_path, monkeypatch, capsys):
+    """torch's CPU allocator fails with a plain RuntimeError (its words as measured here, and Windows'), which cmax
+    train printed as torch's words alone: in the forward or the backward pass it is now a MemoryError naming the
+    step, the device and batch_size, as a CUDA out-of-memory step is. Any other RuntimeError, one that speaks of
+    memory included, goes on unchanged (a bug's traceback is what a report needs)."""
+    from scripts.cli import main
+
+    _, run = straight
+    posix = ("[enforce fail at alloc_cpu.cpp:127] err == 0. DefaultCPUAllocator: can't allocate memory: you tried to "
+             "allocate 70368744177664 bytes. Error code 12 (Cannot allocate memory)")
+    windows = ("[enforce fail at C:\\actions-runner\\alloc_cpu.cpp:72] data. DefaultCPUAllocator: not enough memory: "
+               "you tried to allocate 70368744177664 bytes.")
+    real = train_mod._loss_fn
+
+    def raising(exc, where):
+        class RaiseBackward(torch.autograd.Function):
+            @staticmethod
+            def forward(ctx, x):
+                return x.clone()
+
+            @staticmethod
+            def backward(ctx, grad):
+                raise exc
+
+        def loss(flows, batch, config, step=0):
+            if where == "forward":
+                raise exc
+            out = real(flows, batch, config, step)
+            return {**out, "loss": RaiseBackward.apply(out["loss"])}
+        return loss
+
+    copy = tmp_path / "run"
+    shutil.copytree(run, copy)
+    cfg = dataclasses.replace(CFG, steps=7)
+    for words, where in ((posix, "forward"), (posix, "backward"), (windows, "forward")):
+        exc = RuntimeError(words)
+        with monkeypatch.context() as m:
+            m.setattr(train_mod, "_loss_fn", raising(exc, where))
+            with pytest.raises(MemoryError, match=r"^step 7: cpu ran out of memory with batch_size 2 \(\[enforce fail "
+                               r".*DefaultCPUAllocator: .*\); a smaller batch_size \(or crop\) needs less; stopped, "
+                               r"the last good checkpoint is kept \(.*checkpoint.pt, step 6\)$") as e:
+                train(cfg, sim_file, copy, resume=True, progress=False)
+            assert e.value.__cause__ is exc, where
+            if words is posix and where == "forward":
+                assert main(["train", "--data", str(sim_file), "--out", str(copy), "--resume", "--steps", "7",
+                             "--no-progress"]) == 2
+                err = capsys.readouterr().err
+                assert re.search(r"^cmax: error: out of memory \(step 7: cpu ran out of memory with batch_size 2 .*; "
+                                 r"the run's last checkpoint is kept, run again with --resume", err, re.M), err
+                assert "Traceback" not in err
+    for words in ("mat1 and mat2 shapes cannot be multiplied (2x3 and 4x5)",
+                  "not enough memory to hold the cache",  # (memory, but not torch's CPU allocator)
+                  "CUDA error: an illegal memory access was encountered"):
+        for where in ("forward", "backward"):
+            exc = RuntimeError(words)
+            with monkeypatch.context() as m:
+                m.setattr(train_mod, "_loss_fn", raising(exc, where))
+                with pytest.raises(RuntimeError) as e:
+                    train(cfg, sim_file, copy, resume=True, progress=False)
+            assert e.value is exc and not isinstance(e.value, MemoryError), (words, where)
+    assert load_checkpoint(copy / "checkpoint.pt")["step"] == 6
+    assert _rows(copy / "metrics.csv") == _rows(run / "metrics.csv")[:7]  # (no row of a failed step)
+
+
 def test_a_nan_flow_stops_the_run_naming_the_step(sim_file, tmp_path, monkeypatch):
     """A diverged network's NaN flow: the loss op refuses it (it would drop those events silently), and the
     run stops as on a NaN loss, naming the step, with the last good checkpoint kept."""
