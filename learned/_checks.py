@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import numbers
 
 import torch
 
@@ -10,15 +11,15 @@ __all__ = ["is_count", "is_number", "nonfinite_names"]
 
 
 def is_count(value, least: int) -> bool:
-    """``value`` is an integer (not a bool) >= ``least``: a size a network is built from, checked, not passed
-    through int() (which takes 9.5 as 9, and the text "9" as 9)."""
-    return isinstance(value, int) and not isinstance(value, bool) and value >= least
+    """``value`` is an integer (a Python or numpy one, not a bool) >= ``least``: a size a network is built from,
+    checked, not passed through int() (which takes 9.5 as 9, and the text "9" as 9)."""
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool) and value >= least
 
 
 def is_number(value) -> bool:
-    """``value`` is a finite number (an int or a float, not a bool): not passed through float(), which takes the
-    text "1.5" as 1.5 and True as 1.0."""
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    """``value`` is a finite real number (a Python or numpy int or float, not a bool): not passed through float(),
+    which takes the text "1.5" as 1.5 and True as 1.0."""
+    return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
 
 
 def nonfinite_names(pairs) -> list[str]:

@@ -67,7 +67,7 @@ class EgoDepthNet(FlowNet):
         self.init_disparity_fraction = float(init_disparity_fraction)
         self.rotation_scale = float(rotation_scale)
         self.translation_scale = float(translation_scale)
-        self.pose_channels = pc = 4 * self.base_channels if pose_channels is None else pose_channels
+        self.pose_channels = pc = 4 * self.base_channels if pose_channels is None else int(pose_channels)
         convs = []
         cin = 8 * self.base_channels
         for k in range(_POSE_STAGES):

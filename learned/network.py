@@ -100,8 +100,9 @@ class FlowNet(nn.Module):
             raise ValueError(f"num_residual must be an integer >= 0, got {num_residual!r}")
         if max_flow_px_per_bin is not None and not (is_number(max_flow_px_per_bin) and max_flow_px_per_bin > 0):
             raise ValueError(f"max_flow_px_per_bin must be a finite number > 0 or None, got {max_flow_px_per_bin!r}")
-        self.num_bins = num_bins
-        self.base_channels = c = base_channels
+        self.num_bins = int(num_bins)  # (a numpy integer as a Python int)
+        self.base_channels = c = int(base_channels)
+        num_residual = int(num_residual)
         self.max_flow_px_per_bin = None if max_flow_px_per_bin is None else float(max_flow_px_per_bin)
         enc = [c, 2 * c, 4 * c, 8 * c]
         self.encoder = nn.ModuleList()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import re
 
+import numpy as np
 import pytest
 import torch
 
@@ -86,6 +87,23 @@ def test_bad_inputs():
         FlowNet(base_channels=3)
     with pytest.raises(ValueError, match="seed"):
         FlowNet(base_channels=4, seed=-1)
+
+
+def test_numpy_sizes_are_taken_as_python_numbers():
+    """A numpy integer or float is a number like a Python one (np.bool_ is not): the checks that replaced int()
+    and float() accept it, and the network keeps Python ints."""
+    from learned.egodepth_network import EgoDepthNet
+
+    net = FlowNet(num_bins=np.int64(5), base_channels=np.int32(4), num_residual=np.int64(1),
+                  max_flow_px_per_bin=np.float32(2.0))
+    assert type(net.num_bins) is int and type(net.base_channels) is int and net.max_flow_px_per_bin == 2.0
+    assert net.encoder[0].in_channels == 5 and len(net.residual) == 1
+    ego = EgoDepthNet(np.int64(5), 4, pose_channels=np.int64(8), max_disparity_px=np.float64(64.0))
+    assert type(ego.pose_channels) is int and ego.pose_channels == 8 and ego.max_disparity_px == 64.0
+    with pytest.raises(ValueError, match=r"^num_bins must be an integer >= 1, got np.True_$"):
+        FlowNet(num_bins=np.bool_(True))
+    with pytest.raises(ValueError, match=r"^num_bins must be an integer >= 1, got np.float64\(9.0\)$"):
+        FlowNet(num_bins=np.float64(9.0))
 
 
 @pytest.mark.parametrize("name, value", [("num_bins", 9.5), ("num_bins", "9"), ("num_bins", True), ("num_bins", 0),
