@@ -303,15 +303,18 @@ def default_time_unit(dtype) -> str | None:
 
 def npz_time_dtype(path: str | Path) -> np.dtype:
     """The dtype of the ``t`` array of the ``.npz`` at ``path``, read from its header (the array itself is not
-    read, except in the rare .npy format 3.0). Errors as :func:`load_npz`'s, naming the file."""
+    read, except in the rare .npy format 3.0, or where the archive's member is ``t`` rather than ``t.npy``, which
+    np.load, and so :func:`load_npz`, reads as well). Errors as :func:`load_npz`'s, naming the file."""
     path = Path(path)
     try:
-        with zipfile.ZipFile(path) as archive, archive.open("t.npy") as fh:
-            version = np.lib.format.read_magic(fh)
-            if version == (1, 0):
-                return np.lib.format.read_array_header_1_0(fh)[2]
-            if version == (2, 0):
-                return np.lib.format.read_array_header_2_0(fh)[2]
+        with zipfile.ZipFile(path) as archive:
+            if "t.npy" in archive.namelist():  # (a member "t": np.load's below, not "missing array(s) ['t']")
+                with archive.open("t.npy") as fh:
+                    version = np.lib.format.read_magic(fh)
+                    if version == (1, 0):
+                        return np.lib.format.read_array_header_1_0(fh)[2]
+                    if version == (2, 0):
+                        return np.lib.format.read_array_header_2_0(fh)[2]
         with np.load(path, allow_pickle=False) as data:
             return data["t"].dtype
     except KeyError:

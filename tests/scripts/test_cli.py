@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import contextlib
+import io
 import os
 import re
 import subprocess
 import sys
+import zipfile
 from pathlib import Path
 
 import h5py
@@ -551,6 +553,22 @@ def test_npz_time_dtype_reads_the_header(tmp_path):
     (tmp_path / "bad.npz").write_bytes(b"PK not a zip")
     with pytest.raises(EventsError, match="bad.npz: cannot read as .npz"):
         npz_time_dtype(tmp_path / "bad.npz")
+
+
+def test_npz_time_dtype_of_an_archive_whose_members_have_no_npy_suffix(tmp_path, capsys):
+    """np.load (so load_npz) reads a zip whose members are named t, x, y, p: npz_time_dtype said "missing array(s)
+    ['t']" of it, and cmax solve --time-unit refused a file it had just read."""
+    src = _npz(tmp_path)
+    bare = tmp_path / "bare.npz"
+    with np.load(src) as data, zipfile.ZipFile(bare, "w") as archive:
+        for key in data.files:
+            buffer = io.BytesIO()
+            np.save(buffer, data[key])
+            archive.writestr(key, buffer.getvalue())
+    assert npz_time_dtype(bare) == np.dtype(np.int64)
+    rc, _, err = _run(capsys, bare, "--out", tmp_path / "r.h5", "--time-unit", "us")
+    assert rc == 0, err
+    assert "time_unit" not in read_result(tmp_path / "r.h5", load_flow=False).attrs
 
 
 def test_a_calibration_that_is_not_text_is_a_one_line_error(tmp_path, capsys):
