@@ -13,6 +13,7 @@ time relies on it.
 
 from __future__ import annotations
 
+import numbers
 import warnings
 import zipfile
 from dataclasses import dataclass
@@ -158,11 +159,13 @@ class Events:
 
 def _number(value, name: str, integer: bool = False) -> float | int:
     """``value`` as a float (an int where ``integer``); a TypeError naming ``name`` unless it is one real number
-    (int, float, numpy scalar or 0-d array; where ``integer``, an integer one). A string or None reached
-    numpy's raw errors, an array its "truth value ... is ambiguous", True was taken as 1 and an index of 1.7
-    as 1."""
+    (int, float, numpy scalar or 0-d array, another ``numbers.Real`` such as a Fraction; where ``integer``, an
+    integer one). A string or None reached numpy's raw errors, an array its "truth value ... is ambiguous", True
+    was taken as 1 and an index of 1.7 as 1."""
     if isinstance(value, int) and not isinstance(value, bool):  # (numpy holds no int beyond 64 bits)
         return value if integer else float(value)
+    if not integer and isinstance(value, numbers.Real) and not isinstance(value, bool):  # (a Fraction: numpy's
+        return float(value)  # object dtype, refused below as "no real number")
     try:
         ndim = np.ndim(value)
     except ValueError:  # (a ragged sequence)

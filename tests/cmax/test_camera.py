@@ -1,3 +1,5 @@
+from fractions import Fraction
+
 import numpy as np
 import pytest
 
@@ -62,3 +64,5 @@ def test_intrinsics_that_are_strings_or_bools_are_a_type_error_naming_the_field(
     cam = PinholeCamera(np.float32(200.0), np.int64(210), 170, np.array(125.0), (260, 346), np.float64(0.1))
     assert (cam.fx, cam.fy, cam.cx, cam.cy, cam.baseline_m) == (200.0, 210.0, 170.0, 125.0, 0.1)
     assert all(type(v) is float for v in (cam.fx, cam.fy, cam.cx, cam.cy, cam.baseline_m))
+    # (float() took a Fraction, as any numbers.Real: it is one still, not "no real number")
+    assert PinholeCamera(Fraction(401, 2), 210.0, 170.0, 125.0, (260, 346)).fx == 200.5

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import re
 import warnings
+from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
@@ -348,6 +349,11 @@ def test_window_arguments_that_are_no_numbers_are_a_type_error_naming_them():
     assert len(ev.windows_by_time(np.int64(1))) == 1
     E.check_window(ev, np.float64(0.0), np.array(0.5), (1, 1))
     np.testing.assert_allclose(E.normalised_time(t, np.float32(0.0), 1), t)
+    # a real number of Python's other kinds (numbers.Real) too: a Fraction was "no real number"
+    assert len(ev.slice_time(Fraction(1, 20), Fraction(3, 10))) == 3 and len(ev.windows_by_time(Fraction(1, 4))) == 3
+    E.check_window(ev, Fraction(0), Fraction(1, 2), (1, 1))
+    with pytest.raises(TypeError, match=r"^start must be an integer, got Fraction\(1, 2\) \(Fraction\)"):
+        ev.slice_index(Fraction(1, 2), 5)
 
 
 def test_normalised_time():
