@@ -57,6 +57,7 @@ __all__ = [
     "ResultWriter",
     "SolveResult",
     "WindowRecord",
+    "positive_whole",
     "read_result",
     "read_window_array",
     "read_window_flow",
@@ -355,6 +356,16 @@ def _version_problem(path: Path, f: h5py.File) -> str | None:
     return format_version_problem(path, f.attrs["format_version"], FORMAT_VERSION, key="attribute format_version")
 
 
+def positive_whole(value) -> int | None:
+    """``value`` as an int where it is a whole number >= 1 (an int, or an integral float as a JSON or HDF5 reader
+    may give one; not a bool, not text), else None: a version or a count read from a file."""
+    if isinstance(value, float) and value.is_integer():
+        value = int(value)
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        return None
+    return value
+
+
 def format_version_problem(path, value, current: int, *, key: str = "format_version",
                            reader: str = "this cmax reads", newer: str = "the file was written by a newer cmax",
                            action: str = "read it with the cmax that wrote it, or a later one") -> str | None:
@@ -366,11 +377,10 @@ def format_version_problem(path, value, current: int, *, key: str = "format_vers
         value = value.reshape(()).item()
     elif isinstance(value, np.generic):
         value = value.item()
-    if isinstance(value, float) and value.is_integer():
-        value = int(value)
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+    if positive_whole(value) is None:
         return (f"{path}: {key} is {value!r}, not a format version (a positive integer; {reader} format_version "
                 f"{current})")
+    value = positive_whole(value)
     if value > current:
         return (f"{path}: format_version {value}: {newer}, and {reader} format_version {current} (at most); "
                 f"{action}")

@@ -25,7 +25,7 @@ import numpy as np
 from cmax.atomic import write_text_atomic
 from cmax.camera import PinholeCamera
 from cmax.motion_models import DenseRigidBasis
-from cmax.result_file import SolveResult
+from cmax.result_file import SolveResult, positive_whole
 
 from .metrics import relative_pose
 from .mvsec_gt import MvsecGT, MvsecGTError
@@ -109,11 +109,24 @@ def save_training_statistics(stats: TrainingStatistics, path, train_gt: Sequence
 def _count(value) -> int:
     """A count of a statistics file as an int: a whole number >= 1 (an integral float is taken as one), else
     ValueError (int() truncated 2.5 pixels to 2 and took the text "9" or a negative count, silently)."""
-    if isinstance(value, float) and value.is_integer():
-        value = int(value)
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+    count = positive_whole(value)
+    if count is None:
         raise ValueError(f"not a count: {value!r}")
-    return value
+    return count
+
+
+def _json_number(value) -> float:
+    """A JSON number as a float, else ValueError (float() took the text "5" and true as numbers)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ValueError(f"not a number: {value!r}")
+    return float(value)
+
+
+def _json_vector(value) -> np.ndarray:
+    """A JSON list of numbers as a float64 array, else ValueError (np.asarray took ["1", "2", "3"])."""
+    if not isinstance(value, list):
+        raise ValueError(f"not a list of numbers: {value!r}")
+    return np.array([_json_number(v) for v in value], np.float64)
 
 
 def load_training_statistics(path) -> TrainingStatistics:
@@ -129,8 +142,8 @@ def load_training_statistics(path) -> TrainingStatistics:
             raise MvsecGTError(f"{path}: {key}: missing key (training statistics)")
     values = {}
     count = "a positive whole number (a count)"
-    for key, convert, what in (("mean_depth_m", float, "a number"),
-                               ("mean_velocity_m_per_s", lambda v: np.asarray(v, np.float64), "3 numbers"),
+    for key, convert, what in (("mean_depth_m", _json_number, "a number"),
+                               ("mean_velocity_m_per_s", _json_vector, "3 numbers"),
                                ("n_depth_pixels", _count, count), ("n_pose_pairs", _count, count)):
         try:
             values[key] = convert(doc[key])

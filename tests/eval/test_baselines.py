@@ -215,6 +215,14 @@ def test_a_count_of_the_statistics_file_that_is_not_a_whole_number_is_named(tmp_
             with pytest.raises(MvsecGTError, match=rf"stats\.json: {key}: {re.escape(repr(bad))} is not a positive "
                                                    r"whole number \(a count\) \(training statistics\)"):
                 load_training_statistics(path)
+    # the numbers too: float() took the text "5" and true, np.asarray the texts of a velocity
+    for key, bad, what in (("mean_depth_m", "5", "a number"), ("mean_depth_m", True, "a number"),
+                           ("mean_velocity_m_per_s", ["1", "2", "3"], "3 numbers"),
+                           ("mean_velocity_m_per_s", [True, 0, 1], "3 numbers"),
+                           ("mean_velocity_m_per_s", "123", "3 numbers")):
+        path.write_text(json.dumps({**good, key: bad}))
+        with pytest.raises(MvsecGTError, match=rf"stats\.json: {key}: {re.escape(repr(bad))} is not {what} "):
+            load_training_statistics(path)
     path.write_text(json.dumps({**good, "n_pose_pairs": 3.0}))  # (an integral float is a count)
     stats = load_training_statistics(path)
     assert (stats.n_depth_pixels, stats.n_pose_pairs) == (9, 3) and type(stats.n_pose_pairs) is int
