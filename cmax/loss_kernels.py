@@ -531,8 +531,9 @@ def timestamp_images(x, y, tau, pol, u, v, tau_ref: float, shape: tuple[int, int
     cells without weight)."""
     x = _f64(x, "x")
     n = x.shape[0]
-    if not all(float(s).is_integer() and s >= 1 for s in shape) or len(shape) != 2:
-        raise ValueError(f"shape must be two positive integers (height, width), got {tuple(shape)}")
+    shape = _sensor_size(shape, "shape")  # (its own check took (True, 80) as a 1-row image)
+    if shape is None:
+        raise ValueError("shape must be (height, width), two positive integers, got None")
     if not (np.isfinite(eps) and eps >= 0):
         raise ValueError(f"eps must be a finite number >= 0 (the denominator offset of T), got {eps}")
     return _ts_images_kernel(x, _f64(y, "y", n), _f64(tau, "tau", n), _channels(pol, n),

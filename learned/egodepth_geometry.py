@@ -167,6 +167,6 @@ def relative_motion_to_pose(r_rel, t_rel) -> np.ndarray:
 
 
 def rotation_matrix_to_rotvec(r) -> np.ndarray:
-    """Rotation vectors (N, 3) (axis times angle, rad) of rotation matrices (N, 3, 3) (log map; angles
-    below pi): :func:`cmax.se3.rotation_log`."""
+    """Rotation vectors (N, 3) (axis times angle, rad) of rotation matrices (N, 3, 3) (log map; angles up to
+    pi): :func:`cmax.se3.rotation_log`."""
     return rotation_log(np.asarray(r, dtype=np.float64).reshape(-1, 3, 3))

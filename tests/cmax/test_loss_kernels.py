@@ -230,6 +230,16 @@ def test_timestamp_loss_weight_outside_is_dropped():
     assert normalized == pytest.approx(2 * (0.4 ** 2 + 0.9 ** 2) / 2)  # Z = 2 cells per reference
 
 
+def test_timestamp_images_refuse_a_shape_of_bools_or_texts():
+    # (their own check took (True, 80) as a 1-row image and ("6", "8") as 6 x 8; now the sizes' one rule)
+    x, y, tau, pol = [1.0], [1.0], [0.5], [0]
+    for shape in ((True, W), ("6", "8"), (H, W, 3), (H + 0.5, W), None):
+        with pytest.raises(ValueError, match=r"shape must be \(height, width\), two positive integers, got "):
+            timestamp_images(x, y, tau, pol, [0.0], [0.0], 0.0, shape)
+    s1, _ = timestamp_images(x, y, tau, pol, [0.0], [0.0], 0.0, (np.int64(H), float(W)))
+    assert s1.shape == (2, H, W) and s1[0, 1, 1] == 1.0
+
+
 def test_zero_flow_is_discontinuous_on_integer_coordinates():
     # the DESIGN note's trap: at zero flow each event lights one pixel; a tiny flow spills weight into empty
     # neighbours whose T jumps to the event's tau, so the loss jumps (the solver must not start there)
