@@ -201,7 +201,8 @@ def _add_solve(p: argparse.ArgumentParser) -> None:
                    help="with --gyro: the DAVIS whose IMU is read (davis/<gyro-imu>/imu; default the solved "
                         "camera's). Kalibr's camchain-imucam gives every camera's T_cam_imu relative to the one "
                         "IMU it was calibrated with: for --camera right on such a calibration, name that IMU")
-    p.add_argument("--gyro-bias", nargs="+", default=None, metavar=_Forms("WX WY WZ | auto | still T0 T1"),
+    p.add_argument("--gyro-bias", nargs="+", action=_Greedy, default=None,
+                   metavar=_Forms("WX WY WZ | auto | still T0 T1"),
                    help="with --gyro: the gyroscope's bias in rad/s (IMU frame), subtracted (default 0); auto: "
                         f"estimated first, as the median difference between the gyro and the method's own "
                         f"solve of the angular velocity on {GYRO_BIAS_WINDOWS} windows spread over the run; "
@@ -1061,7 +1062,7 @@ def _add_tables(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default=None, metavar="FILE", help="also write the tables to FILE")
     p.add_argument("--allow-mixed-protocols", action="store_true",
                    help="tabulate results evaluated under different protocols")
-    p.add_argument("--sequences", nargs="+", default=None, metavar="SEQ",
+    p.add_argument("--sequences", nargs="+", action=_Greedy, default=None, metavar="SEQ",
                    help="table columns instead of the paper's (e.g. simulated sequences): the flow table, and "
                         "the egomotion and depth tables where the folders hold such results")
 
@@ -1721,11 +1722,34 @@ class _HelpFormatter(argparse.HelpFormatter):
         return super()._format_args(action, default_metavar)
 
 
+class _Greedy(argparse.Action):
+    """``store`` for an ``nargs="+"`` option that remembers on the parser what it took: it takes every value after
+    it, a positional argument too, and :class:`_Parser` then says so."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        parser.greedy_taken = (option_string, list(values))
+        setattr(namespace, self.dest, values)
+
+
+class _Parser(argparse.ArgumentParser):
+    """A subcommand's parser: a missing positional argument after a :class:`_Greedy` option took values is named
+    with that option (``cmax solve --gyro-bias auto DATA`` was told only that EVENTS is required)."""
+
+    greedy_taken = None
+
+    def error(self, message):
+        if self.greedy_taken is not None and message.startswith("the following arguments are required"):
+            option, values = self.greedy_taken
+            message += (f" ({option} took every value after it, {' '.join(values)}: give the positional "
+                        f"arguments before {option}, or another option after its values)")
+        super().error(message)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``cmax`` argument parser with one subparser per entry of :data:`COMMANDS`."""
     parser = argparse.ArgumentParser(prog="cmax", description="Motion estimation from event cameras by "
                                      "motion compensation (contrast maximisation).")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", title="commands")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", title="commands", parser_class=_Parser)
     for name, help_text, add_arguments, run in COMMANDS:
         p = sub.add_parser(name, help=help_text, description=help_text, formatter_class=_HelpFormatter)
         add_arguments(p)

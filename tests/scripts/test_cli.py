@@ -147,6 +147,29 @@ def test_gyro_bias_help_names_its_forms_once(capsys, monkeypatch):
     assert "--gyro-bias: expected at least one argument" in capsys.readouterr().err
 
 
+def test_a_positional_taken_by_a_greedy_option_is_named_with_it(capsys):
+    """``--gyro-bias auto DATA`` (and ``tables --sequences A B DIR``): the option takes every value after it, and
+    argparse said only that EVENTS (DIR) is required. The error now names the option and what it took; without
+    such an option the message is argparse's own."""
+    from scripts.cli import build_parser
+
+    for argv, missing, option, took in (
+            (["solve", "--gyro", "--gyro-bias", "auto", "x_data.hdf5", "--out", "r.h5"], "EVENTS", "--gyro-bias",
+             "auto x_data.hdf5"),
+            (["tables", "--sequences", "a", "b", "evals"], "DIR", "--sequences", "a b evals")):
+        with pytest.raises(SystemExit) as exc:
+            build_parser().parse_args(argv)
+        err = capsys.readouterr().err
+        assert exc.value.code == 2
+        assert (f"error: the following arguments are required: {missing} ({option} took every value after it, "
+                f"{took}: give the positional arguments before {option}, or another option after its values)") in err
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["solve", "--out", "r.h5"])
+    assert capsys.readouterr().err.rstrip().endswith("error: the following arguments are required: EVENTS")
+    args = build_parser().parse_args(["solve", "x_data.hdf5", "--gyro-bias", "auto", "--out", "r.h5"])
+    assert args.events == "x_data.hdf5" and args.gyro_bias == ["auto"]
+
+
 def test_simulate_help_says_scene_and_out_are_required_unless_list(capsys, monkeypatch):
     """argparse prints ``[SCENE]`` and ``[--out DIR]`` (optional for --list): their help says a run needs them."""
     out = _help(capsys, monkeypatch, "simulate")
