@@ -151,7 +151,8 @@ def event_volume(events: Events, num_bins: int = 9, sensor_size: tuple[int, int]
         (B, H, W) or (2B, H, W) float32 (accumulated in float64 per thread, rounded once).
 
     Raises:
-        EventsError: zero-duration window with more than one event, bad sizes.
+        EventsError: zero-duration window with more than one event, bad sizes (a volume no memory holds).
+        MemoryError: naming ``num_bins`` and the sensor size, where the volume's buffers cannot be allocated.
     """
     check_events(events)
     if isinstance(num_bins, bool) or not isinstance(num_bins, (int, np.integer)) or num_bins < 2:
@@ -164,6 +165,17 @@ def event_volume(events: Events, num_bins: int = 9, sensor_size: tuple[int, int]
         raise EventsError(f"sensor_size {(height, width)} does not match the events' {events.sensor_size}")
     n = len(events)
     channels = 2 * int(num_bins) if split_polarity else int(num_bins)
+    threads = _numba_setup.check_num_threads(num_threads)
+    # the kernel's buffers: ``threads`` float64 volumes (one where a single thread) and the float32 result. Their
+    # sizes in the kernel's int64 wrapped round beyond 2**63 (2**62 bins of a 4 x 4 sensor: a volume of 0
+    # values, written out of bounds: a segfault); numba's own failure named neither argument
+    values = channels * height * width
+    needed = values * (8 * threads + 4)
+    what = (f"num_bins={int(num_bins)}{' (split_polarity: twice the channels)' if split_polarity else ''} on the "
+            f"{height}x{width} sensor_size make a volume of {values:,} values ({needed / 2**30:.3g} GiB with "
+            f"{threads} thread(s)' buffers)")
+    if needed > np.iinfo(np.intp).max:
+        raise EventsError(f"{what}: beyond any memory")
     if n == 0:
         return np.zeros((channels, height, width), dtype=np.float32)
     t0 = float(events.t[0]) if t0_s is None else float(t0_s)
@@ -175,6 +187,8 @@ def event_volume(events: Events, num_bins: int = 9, sensor_size: tuple[int, int]
             t1 = t0  # a single event: t* = 0, bin 0
         else:
             raise EventsError(f"zero_duration: window [{t0}, {t1}] has no positive length ({n} events)")
-    threads = _numba_setup.check_num_threads(num_threads)
-    return _volume_kernel(events.x, events.y, events.t, events.p, t0, t1, int(num_bins), height, width,
-                          bool(split_polarity), threads)
+    try:
+        return _volume_kernel(events.x, events.y, events.t, events.p, t0, t1, int(num_bins), height, width,
+                              bool(split_polarity), threads)
+    except MemoryError as exc:
+        raise MemoryError(f"{what}: not enough memory") from exc

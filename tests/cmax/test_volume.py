@@ -191,3 +191,18 @@ def test_events_that_are_not_events_are_named():
     raw = np.zeros(3, dtype=[("x", "u2"), ("y", "u2"), ("t", "i8"), ("p", "i1")])
     with pytest.raises(TypeError, match="events must be a cmax.events.Events, got ndarray .convert it with"):
         event_volume(raw, 3, (H, W))
+
+
+def test_a_volume_beyond_any_memory_is_named():
+    """2**62 bins of a 4 x 4 sensor made the kernel's int64 volume size wrap round to 0 values, then written
+    out of bounds (a segfault where events fall in later bins); a merely huge one was numba's MemoryError naming
+    no argument."""
+    ev = from_arrays([0.0, 1.0], [0.0, 1.0], [0.0, 1.0], [1, -1], (4, 4))
+    with pytest.raises(EventsError, match=r"num_bins=4611686018427387904 on the 4x4 sensor_size .* beyond any memory"):
+        event_volume(ev, 2**62)
+    with pytest.raises(EventsError, match=r"split_polarity: twice the channels.*beyond any memory"):
+        event_volume(ev, 2**61, split_polarity=True)
+    with pytest.raises(EventsError, match="beyond any memory"):  # (numpy's "array is too big" before)
+        event_volume(ev.slice_index(0, 0), 2**62)
+    with pytest.raises(MemoryError, match=r"num_bins=1000000000000000 on the 4x4 sensor_size .* not enough memory"):
+        event_volume(ev, 10**15)
