@@ -14,7 +14,7 @@ import numpy as np
 from numba import njit, prange
 
 from . import _numba_setup
-from .events import Events, EventsError, _sensor_size, check_events
+from .events import Events, EventsError, _number, _sensor_size, check_events
 
 __all__ = ["event_volume"]
 
@@ -141,7 +141,8 @@ def event_volume(events: Events, num_bins: int = 9, sensor_size: tuple[int, int]
         num_bins: B >= 2, the number of time bins.
         sensor_size: (height, width); defaults to ``events.sensor_size``.
         t0_s, t1_s: the time that maps to bin 0 and to bin B - 1; default: the first and last event.
-            Events outside [t0, t1] keep only the weight that falls inside the bins.
+            Events outside [t0, t1] keep only the weight that falls inside the bins. Real numbers (else a
+            TypeError).
         split_polarity: False: one signed volume (B, H, W), weight p_i (the paper). True: unsigned
             counts with separate channels per polarity, (2B, H, W): bins 0..B-1 positive events,
             B..2B-1 negative events.
@@ -178,8 +179,9 @@ def event_volume(events: Events, num_bins: int = 9, sensor_size: tuple[int, int]
         raise EventsError(f"{what}: beyond any memory")
     if n == 0:
         return np.zeros((channels, height, width), dtype=np.float32)
-    t0 = float(events.t[0]) if t0_s is None else float(t0_s)
-    t1 = float(events.t[-1]) if t1_s is None else float(t1_s)
+    # (float() read the string "0" as 0 s and True as 1 s)
+    t0 = float(events.t[0]) if t0_s is None else _number(t0_s, "t0_s")
+    t1 = float(events.t[-1]) if t1_s is None else _number(t1_s, "t1_s")
     if not (np.isfinite(t0) and np.isfinite(t1)):
         raise EventsError(f"window bounds must be finite, got [{t0}, {t1}]")
     if not t1 > t0:

@@ -163,6 +163,12 @@ def test_bad_input():
         event_volume(ev, 3, (-5, 8))
     with pytest.raises(ValueError, match="num_threads"):
         event_volume(ev, 3, (H, W), num_threads=0)
+    # window bounds that are no real numbers (float() took "0" as 0 s, True as 1 s; an array was numpy's error)
+    for bad in ("0", True, np.array([0.0, 1.0]), 1j):
+        with pytest.raises(TypeError, match="t0_s must be a real number"):
+            event_volume(ev, 3, (H, W), t0_s=bad)
+        with pytest.raises(TypeError, match="t1_s must be a real number"):
+            event_volume(ev, 3, (H, W), t1_s=bad)
 
 
 @pytest.mark.parametrize("integer", [False, True])
