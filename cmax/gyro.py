@@ -197,10 +197,12 @@ def still_start(gyro, ts, block_s: float = 0.05, min_s: float = 0.2) -> float:
         return 0.0
     if not (np.all(np.isfinite(t)) and np.all(np.isfinite(g)) and np.all(np.diff(t) > 0)):
         return 0.0
-    block = np.floor((t - t[0]) / block_s).astype(np.int64)  # (non-decreasing: the samples' times increase)
+    block = np.floor((t - t[0]) / block_s)  # (non-decreasing: the samples' times increase)
     # a still block holds two samples or more, so at most K / 2 blocks are looked at (not every block of a
-    # long gap in the samples' times)
-    blocks = min(int(block[-1]) + 1, t.size // 2 + 1)
+    # long gap in the samples' times); the later ones' numbers are clipped before they are made integers (a
+    # gap of 1e15 s in 1 ns blocks, or a block_s of 1e-300 s, overflowed int64: an IndexError)
+    blocks = int(min(block[-1] + 1, t.size // 2 + 1))
+    block = np.minimum(block, blocks).astype(np.int64)
     edges = np.searchsorted(block, np.arange(blocks + 1))  # block b holds samples edges[b]:edges[b + 1]
     first = g[edges[0]:edges[1]]
     if first.shape[0] < 2:

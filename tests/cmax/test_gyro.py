@@ -280,3 +280,10 @@ def test_still_start_of_bad_samples_is_none():
     gap = ts.copy()
     gap[-1] = 1e12
     assert still_start(still, gap) == pytest.approx(0.4)  # its eight blocks before the gap
+    # block numbers beyond int64 (a gap of 1e15 s in 1 ns blocks, a block of 1e-300 s) were an IndexError
+    huge = np.array([0.0, 0.01, 0.02, 0.03, 1e15, 2e15])
+    assert still_start(np.zeros((6, 3)), huge, 1e-9) == 0.0  # (one sample per block)
+    assert still_start(still, ts, 1e-300) == 0.0
+    # two still blocks of two samples, one of one, then a gap of 5e20 blocks
+    tiny = np.array([0.0, 1.0, 2.0, 3.0, 4.0, 1e15 * 2.0**20]) * 2.0**-20
+    assert still_start(np.zeros((6, 3)), tiny, 2.0**-19, 0.0) == pytest.approx(2.0**-18, abs=1e-9)
