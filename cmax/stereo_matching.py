@@ -241,6 +241,12 @@ def _shift_max(cost: np.ndarray, rows: int, cols: int | None = None) -> np.ndarr
     with the border value repeated. Odd sizes in compiled passes (scipy's took about 0.11 s per call on a
     49 x 260 x 346 volume), even ones by scipy."""
     cols = rows if cols is None else cols
+    _, h, w = cost.shape
+    # a window reaching past the image either side from every pixel is the whole image's: the same filter (both
+    # pad by the half-size: a shift_window of 10**9 + 1 asked for 15 GiB per row of the kernels' pad, 10**9 for
+    # 8 GiB of scipy's line buffer)
+    rows = min(rows, 2 * h + rows % 2)
+    cols = min(cols, 2 * w + cols % 2)
     if rows % 2 == 0 or cols % 2 == 0:
         return maximum_filter(cost, size=(1, rows, cols), mode="nearest")
     out = np.ascontiguousarray(cost, dtype=np.float64)

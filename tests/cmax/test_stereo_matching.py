@@ -211,12 +211,18 @@ def test_best_disparity_kernel_matches_numpy(right_view):
         np.testing.assert_array_equal(a, b)
 
 
-@pytest.mark.parametrize("size", [1, 2, 3, 5, 11, 17, (1, 11), (3, 1), (5, 17), (2, 5)])
+@pytest.mark.parametrize("size", [1, 2, 3, 5, 11, 17, (1, 11), (3, 1), (5, 17), (2, 5), 25, 27, 37, 39, (27, 1),
+                                  (1, 39), 26, 28, (1, 38), (1, 40), 10**9 + 1, (3, 2 * 10**9 + 1), 10**9,
+                                  (2 * 10**9, 5)])
 def test_shift_window_maximum_matches_scipy(size):
+    # (windows reaching past the 13 x 19 volume: the whole of it; a half-size of 10**9 was a padding of that
+    # many rows or columns, a MemoryError from inside the kernel, or 8 GiB of scipy's buffer)
     rows, cols = (size, size) if np.ndim(size) == 0 else size
     rng = np.random.default_rng(rows * 100 + cols)
     cost = np.round(rng.uniform(-1.0, 1.0, (4, 13, 19)), 2)  # ties included
-    ref = maximum_filter(cost, size=(1, rows, cols), mode="nearest")
+    # (scipy's own filter pads by the half-size too: the reference of a huge window is the 40 x 40 one, the
+    # sizes from 26 up to it reference the same)
+    ref = maximum_filter(cost, size=(1, min(rows, 40 + rows % 2), min(cols, 40 + cols % 2)), mode="nearest")
     np.testing.assert_array_equal(_shift_max(cost, rows, cols), ref)
 
 
