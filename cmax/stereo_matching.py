@@ -38,6 +38,7 @@ from numba import njit
 from scipy.ndimage import distance_transform_edt, maximum_filter
 
 from . import _numba_setup  # noqa: F401  (threading layer before any kernel compiles)
+from .events import _number, _whole_size
 
 __all__ = ["fill_background", "fill_nearest", "match_disparity", "ncc_cost_volume"]
 
@@ -120,11 +121,12 @@ def _images(a, b) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _radii(radius) -> tuple[int, int]:
-    """(row radius, column radius) of ``radius``: an int (a square window) or a (rows, columns) pair."""
-    r = (radius, radius) if np.ndim(radius) == 0 else tuple(radius)
-    if len(r) != 2 or min(int(k) for k in r) < 1 or any(int(k) != k for k in r):
+    """(row radius, column radius) of ``radius``: an int (a square window) or a (rows, columns) pair (whole
+    numbers >= 1: not NaN/inf, an OverflowError of int() before, nor a string or a bool, which it took)."""
+    r = _whole_size((radius, radius) if np.ndim(radius) == 0 else radius)
+    if r is None:
         raise ValueError(f"radius must be an int >= 1 or a (rows, columns) pair of them, got {radius!r}")
-    return int(r[0]), int(r[1])
+    return r
 
 
 def ncc_cost_volume(left, right, max_disparity: int, radius) -> np.ndarray:
@@ -132,9 +134,11 @@ def ncc_cost_volume(left, right, max_disparity: int, radius) -> np.ndarray:
     docstring); -1 where either window has no variance. ``left``, ``right``: (H, W) or (C, H, W).
     ``radius``: an int (a ``2 radius + 1`` square) or (row radius, column radius)."""
     a, b = _images(left, right)
-    max_disparity = int(max_disparity)
-    if max_disparity < 2 or max_disparity >= a.shape[2]:
-        raise ValueError(f"max_disparity must be in [2, image width), got {max_disparity}")
+    d = _number(max_disparity, "max_disparity")  # (int() took "5" and truncated 5.7; NaN/inf were its errors)
+    if not (np.isfinite(d) and d == round(d) and 2 <= d < a.shape[2]):
+        raise ValueError(f"max_disparity must be a whole number in [2, image width {a.shape[2]}), got "
+                         f"{max_disparity!r}")
+    max_disparity = int(d)
     ry, rx = _radii(radius)
     out = np.empty((max_disparity + 1,) + a.shape[1:])
     _cost_kernel(a, b, max_disparity, ry, rx, out)
@@ -265,11 +269,11 @@ def _shift_sizes(shift_window) -> tuple[tuple[int, int], ...]:
     items = shift_window if isinstance(shift_window, (tuple, list)) else (shift_window,)
     sizes = []
     for k in items:
-        pair = (k, k) if np.ndim(k) == 0 else tuple(k)
-        if len(pair) != 2 or min(int(a) for a in pair) < 1 or any(int(a) != a for a in pair):
+        pair = _whole_size((k, k) if np.ndim(k) == 0 else k)  # (whole numbers: not NaN/inf, a string, a bool)
+        if pair is None:
             raise ValueError(f"shift_window must be >= 1, (rows, columns) pairs of such, or a tuple of "
                              f"them, got {shift_window!r}")
-        sizes.append((int(pair[0]), int(pair[1])))
+        sizes.append(pair)
     if not sizes:
         raise ValueError(f"shift_window must be >= 1 (or a tuple of such), got {shift_window!r}")
     return tuple(sizes)
@@ -306,16 +310,21 @@ def match_disparity(left, right, max_disparity: int = 48, radius=11, shift_windo
     object's edge, is rejected).
     """
     sizes = _shift_sizes(shift_window)
-    if lr_tolerance is not None and not lr_tolerance >= 0:
+    # real numbers (a TypeError naming them: float() took the string "0.5", True as 1)
+    lr = None if lr_tolerance is None else _number(lr_tolerance, "lr_tolerance")
+    if lr is not None and not lr >= 0:
         raise ValueError(f"lr_tolerance must be >= 0 px or None, got {lr_tolerance}")
-    if not agree_tolerance >= 0:
+    agree = _number(agree_tolerance, "agree_tolerance")
+    if not agree >= 0:
         raise ValueError(f"agree_tolerance must be >= 0 px, got {agree_tolerance}")
-    lr = None if lr_tolerance is None else float(lr_tolerance)
+    min_ncc = _number(min_ncc, "min_ncc")
+    if np.isnan(min_ncc):  # (no correlation is >= NaN: every pixel unmatched, unsaid)
+        raise ValueError("min_ncc must be a number, got nan")
     cost = ncc_cost_volume(left, right, max_disparity, radius)
-    disparity, matched, peak = _match_one(cost, sizes[0], float(min_ncc), lr)
+    disparity, matched, peak = _match_one(cost, sizes[0], min_ncc, lr)
     for size in sizes[1:]:
-        other, other_matched, _ = _match_one(cost, size, float(min_ncc), lr)
-        matched &= other_matched & (np.abs(other - disparity) <= float(agree_tolerance))
+        other, other_matched, _ = _match_one(cost, size, min_ncc, lr)
+        matched &= other_matched & (np.abs(other - disparity) <= agree)
     return np.where(matched, disparity, np.nan), peak
 
 

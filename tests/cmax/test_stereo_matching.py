@@ -85,6 +85,24 @@ def test_textureless_and_bad_input():
     for shift in (0, (3, (1, 0)), ((1, 2, 3),), ()):
         with pytest.raises(ValueError, match="shift_window"):
             match_disparity(flat, flat, max_disparity=5, shift_window=shift)
+    # NaN/inf (int()'s own ValueError or OverflowError before), strings and bools (int() took them), a
+    # fraction (truncated before)
+    for bad in (np.nan, np.inf, "5", True, 5.7, np.array([5, 6])):
+        with pytest.raises((ValueError, TypeError), match="max_disparity"):
+            ncc_cost_volume(flat, flat, bad, 2)
+    assert ncc_cost_volume(flat, flat, 5.0, 2).shape == (6, 20, 30)  # (a whole float is still one)
+    for bad in (np.nan, np.inf, "2", True, (2, np.inf), (True, 2)):
+        with pytest.raises(ValueError, match="radius"):
+            ncc_cost_volume(flat, flat, 5, bad)
+        with pytest.raises(ValueError, match="shift_window"):
+            match_disparity(flat, flat, max_disparity=5, shift_window=bad)
+    for name in ("lr_tolerance", "agree_tolerance", "min_ncc"):
+        with pytest.raises(TypeError, match=f"{name} must be a real number"):
+            match_disparity(flat, flat, max_disparity=5, **{name: "1"})
+        with pytest.raises(TypeError, match=f"{name} must be a real number"):
+            match_disparity(flat, flat, max_disparity=5, **{name: True})
+    with pytest.raises(ValueError, match="min_ncc must be a number, got nan"):
+        match_disparity(flat, flat, max_disparity=5, min_ncc=np.nan)
 
 
 def test_fill_nearest():
