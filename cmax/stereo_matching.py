@@ -361,8 +361,11 @@ def fill_background(values: np.ndarray) -> np.ndarray:
 
 def fill_nearest(values: np.ndarray) -> np.ndarray:
     """``values`` (H, W) with every NaN replaced by the nearest finite value (Euclidean distance; ties
-    by scipy's distance transform). Raises ValueError when no value is finite."""
+    by scipy's distance transform). Raises ValueError when no value is finite, or for values that are not
+    (H, W) (a 1-D or 3-D array was a bare "not enough / too many values to unpack")."""
     values = np.asarray(values, dtype=np.float64)
+    if values.ndim != 2:
+        raise ValueError(f"values must be (H, W), got shape {values.shape}")
     known = np.isfinite(values)
     if not known.any():
         raise ValueError("no finite value to fill from")

@@ -172,6 +172,9 @@ def test_fill_background_matches_a_row_by_row_loop():
             assert got[i, j] == want or (np.isnan(want) and np.isnan(got[i, j]))
     with pytest.raises(ValueError, match="H, W"):
         fill_background(np.zeros(3))
+    for shape in ((3,), (2, 3, 4)):  # (a bare "not enough / too many values to unpack" before)
+        with pytest.raises(ValueError, match=r"values must be \(H, W\), got shape"):
+            fill_nearest(np.ones(shape))
 
 
 def test_shift_windows_must_agree():
