@@ -21,13 +21,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .events import Events
+from .events import Events, check_events
 
 __all__ = ["FlickerFiltered", "detect_flicker_frequency", "flicker_coherence", "flicker_pixels",
            "remove_flicker"]
 
 
 def _pixel_index(events: Events) -> tuple[np.ndarray, int, tuple[int, int]]:
+    check_events(events)  # (a raw array: an AttributeError, no attribute 'sensor_size')
     if events.sensor_size is None:
         raise ValueError("the flicker filter needs events with a sensor size")
     h, w = events.sensor_size
@@ -79,6 +80,7 @@ def detect_flicker_frequency(events: Events, candidates_hz=None, busiest_fractio
     cands = np.arange(50.0, 301.0) if candidates_hz is None else np.asarray(candidates_hz, np.float64).ravel()
     if cands.size == 0 or np.any(~(cands > 0)):
         raise ValueError("candidates_hz must be positive frequencies")
+    check_events(events)  # (before len(): an empty raw array had no flicker, unsaid)
     if len(events) == 0:
         return float("nan"), 0.0
     idx, npix, _ = _pixel_index(events)
@@ -109,6 +111,7 @@ def remove_flicker(events: Events, frequency_hz: float | None = None, min_events
     ``frequency_hz=None`` detects it (:func:`detect_flicker_frequency`); when the detection's score
     is below ``min_detection_score`` nothing is removed.
     """
+    check_events(events)
     if len(events) == 0:
         h, w = events.sensor_size or (0, 0)
         return events, np.zeros((h, w), bool), float("nan")

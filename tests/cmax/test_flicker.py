@@ -98,3 +98,16 @@ def test_the_wrapper_passes_the_reference_time_through():
     wrapped(win.events, win.t0_s, win.t1_s, (40, 60), reference_t0_s=1.25)
     assert seen["reference_t0_s"] == 1.25
     assert not FlickerFiltered(lambda *a: None).takes_reference_time
+
+
+def test_events_that_are_not_events_are_named():
+    """A raw (N, 4) or structured array was an AttributeError ('no attribute sensor_size'), and an empty one
+    had no flicker at all."""
+    raw = np.zeros((5, 4))
+    calls = (lambda e: flicker_coherence(e, 100.0), lambda e: flicker_pixels(e, 100.0),
+             detect_flicker_frequency, remove_flicker, lambda e: remove_flicker(e, 100.0),
+             lambda e: FlickerFiltered(lambda *a: None, 100.0)(e, 0.0, 1.0))
+    for call in calls:
+        for bad in (raw, raw[:0]):
+            with pytest.raises(TypeError, match="events must be a cmax.events.Events, got ndarray"):
+                call(bad)
