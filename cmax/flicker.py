@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .events import Events, check_events
+from .events import Events, _number, check_events
 
 __all__ = ["FlickerFiltered", "detect_flicker_frequency", "flicker_coherence", "flicker_pixels",
            "remove_flicker"]
@@ -37,13 +37,21 @@ def _pixel_index(events: Events) -> tuple[np.ndarray, int, tuple[int, int]]:
     return yi * w + xi, h * w, (h, w)
 
 
+def _frequency(frequency_hz) -> float:
+    """``frequency_hz`` as a float: a TypeError unless a real number (a string or None reached numpy's isfinite,
+    True was 1 Hz), a ValueError unless a finite positive one."""
+    f = _number(frequency_hz, "frequency_hz")
+    if not (np.isfinite(f) and f > 0):
+        raise ValueError(f"frequency_hz must be a positive number, got {frequency_hz!r}")
+    return f
+
+
 def flicker_coherence(events: Events, frequency_hz: float) -> tuple[np.ndarray, np.ndarray]:
     """Per-pixel phasor coherence ``c`` (H, W) float64 in [0, 1] at ``frequency_hz`` and event counts (H, W)."""
-    if not (np.isfinite(frequency_hz) and frequency_hz > 0):
-        raise ValueError(f"frequency_hz must be a positive number, got {frequency_hz!r}")
+    frequency_hz = _frequency(frequency_hz)
     idx, npix, shape = _pixel_index(events)
     t = events.t - (events.t[0] if len(events) else 0.0)
-    phase = 2.0 * np.pi * float(frequency_hz) * t
+    phase = 2.0 * np.pi * frequency_hz * t
     p = events.p.astype(np.float64)
     re = np.bincount(idx, p * np.cos(phase), minlength=npix)
     im = np.bincount(idx, p * np.sin(phase), minlength=npix)
@@ -58,8 +66,12 @@ def flicker_pixels(events: Events, frequency_hz: float, min_events: int = 4,
     events, at least two of each polarity, spread over at least ``min_periods`` flicker periods, with
     phasor coherence >= ``min_coherence`` (see the module docstring). The polarity and span tests keep
     an edge passing a pixel (a burst of one polarity, coherent at any low frequency) out."""
-    if min_events < 2 or not (0 < min_coherence <= 1) or min_periods < 0:
-        raise ValueError("min_events must be >= 2, min_coherence in (0, 1], min_periods >= 0")
+    # (real numbers, NaN refused: a NaN min_events or min_periods flagged no pixel, unsaid)
+    values = [_number(v, name) for v, name in ((min_events, "min_events"), (min_coherence, "min_coherence"),
+                                               (min_periods, "min_periods"))]
+    if not (values[0] >= 2 and 0 < values[1] <= 1 and values[2] >= 0):
+        raise ValueError(f"min_events must be >= 2, min_coherence in (0, 1], min_periods >= 0, got {min_events!r}, "
+                         f"{min_coherence!r}, {min_periods!r}")
     c, n = flicker_coherence(events, frequency_hz)
     idx, npix, shape = _pixel_index(events)
     on = np.bincount(idx, events.p > 0, minlength=npix).reshape(shape)
@@ -78,15 +90,21 @@ def detect_flicker_frequency(events: Events, candidates_hz=None, busiest_fractio
     summed phasor magnitude over the busiest ``busiest_fraction`` of the pixels with events (at most
     ``max_events`` of their events), relative to the number of events (score in [0, 1])."""
     cands = np.arange(50.0, 301.0) if candidates_hz is None else np.asarray(candidates_hz, np.float64).ravel()
-    if cands.size == 0 or np.any(~(cands > 0)):
+    if cands.size == 0 or np.any(~((cands > 0) & np.isfinite(cands))):  # (inf: a NaN score, never picked)
         raise ValueError("candidates_hz must be positive frequencies")
+    fraction = _number(busiest_fraction, "busiest_fraction")
+    if not 0 < fraction <= 1:  # (0 or less took one pixel, NaN was int()'s error)
+        raise ValueError(f"busiest_fraction must be in (0, 1], got {busiest_fraction!r}")
+    max_events = _number(max_events, "max_events", integer=True)
+    if max_events < 1:  # (numpy's "zero-size array to reduction operation" before)
+        raise ValueError(f"max_events must be >= 1, got {max_events!r}")
     check_events(events)  # (before len(): an empty raw array had no flicker, unsaid)
     if len(events) == 0:
         return float("nan"), 0.0
     idx, npix, _ = _pixel_index(events)
     n = np.bincount(idx, minlength=npix)
     active = np.flatnonzero(n)
-    k = max(1, int(np.ceil(busiest_fraction * active.size)))
+    k = max(1, int(np.ceil(fraction * active.size)))
     busy = active[np.argsort(n[active])[-k:]]
     sel = np.flatnonzero(np.isin(idx, busy))[:max_events]
     _, local = np.unique(idx[sel], return_inverse=True)
@@ -112,12 +130,15 @@ def remove_flicker(events: Events, frequency_hz: float | None = None, min_events
     is below ``min_detection_score`` nothing is removed.
     """
     check_events(events)
+    threshold = _number(min_detection_score, "min_detection_score")
+    if np.isnan(threshold):  # (no score is below NaN: whatever was detected was removed)
+        raise ValueError("min_detection_score must be a number, got nan")
     if len(events) == 0:
         h, w = events.sensor_size or (0, 0)
         return events, np.zeros((h, w), bool), float("nan")
     if frequency_hz is None:
         frequency_hz, score = detect_flicker_frequency(events)
-        if score < min_detection_score:
+        if score < threshold:
             return events, np.zeros(events.sensor_size, bool), float("nan")
     mask = flicker_pixels(events, frequency_hz, min_events, min_coherence)
     idx, _, _ = _pixel_index(events)

@@ -111,3 +111,40 @@ def test_events_that_are_not_events_are_named():
         for bad in (raw, raw[:0]):
             with pytest.raises(TypeError, match="events must be a cmax.events.Events, got ndarray"):
                 call(bad)
+
+
+def test_numbers_that_are_no_numbers_are_named():
+    """Strings, None, bools and arrays for the settings reached numpy's or Python's own errors (or were taken:
+    True as 1 Hz); NaN thresholds flagged nothing (min_events, min_periods) or removed whatever was detected
+    (min_detection_score); a busiest_fraction of 0 or less took one pixel, a max_events of 0 was numpy's
+    "zero-size array" error."""
+    ev, _, _ = _with_lamp()
+    for bad in ("120", None, True, np.array([100.0, 120.0]), 1j):
+        with pytest.raises(TypeError, match="frequency_hz must be a real number"):
+            flicker_coherence(ev, bad)
+        if bad is not None:  # (None: detect it)
+            with pytest.raises(TypeError, match="frequency_hz must be a real number"):
+                remove_flicker(ev, bad)
+    for i, name in enumerate(("min_events", "min_coherence", "min_periods")):
+        args = [4, 0.6, 1.5]
+        args[i] = "2"
+        with pytest.raises(TypeError, match=f"{name} must be a real number"):
+            flicker_pixels(ev, 120.0, *args)
+        args[i] = np.nan
+        with pytest.raises(ValueError, match="min_events must be >= 2"):
+            flicker_pixels(ev, 120.0, *args)
+    for bad in (0.0, -1.0, np.nan, 1.5):
+        with pytest.raises(ValueError, match="busiest_fraction must be in"):
+            detect_flicker_frequency(ev, busiest_fraction=bad)
+    for bad in (0, -5):
+        with pytest.raises(ValueError, match="max_events must be >= 1"):
+            detect_flicker_frequency(ev, max_events=bad)
+    with pytest.raises(TypeError, match="max_events must be an integer"):
+        detect_flicker_frequency(ev, max_events=10.5)
+    with pytest.raises(ValueError, match="candidates_hz"):
+        detect_flicker_frequency(ev, [np.inf, 120.0])
+    with pytest.raises(ValueError, match="min_detection_score must be a number"):
+        remove_flicker(ev, min_detection_score=np.nan)
+    with pytest.raises(TypeError, match="min_detection_score must be a real number"):
+        remove_flicker(ev, min_detection_score="0.75")
+    assert flicker_pixels(ev, 120, 4.0).sum() == flicker_pixels(ev, 120.0).sum() > 0  # (whole floats, ints: fine)
