@@ -44,15 +44,26 @@ __all__ = ["RawGrid", "RectifiedEventSource", "RectifiedSolver", "sample_bilinea
 
 def sample_bilinear(image: np.ndarray, qx: np.ndarray, qy: np.ndarray) -> np.ndarray:
     """``image`` (..., H, W) sampled bilinearly at the points ``(qx, qy)`` (same shape as each other; clamped
-    to the image): :func:`cmax.loss_kernels.sample` at the clamped points, per leading index."""
+    to the image): :func:`cmax.loss_kernels.sample` at the clamped points, per leading index. Returns
+    (..., *qx.shape). ValueError for an image that is not (..., H, W) with H, W >= 1, points of two shapes
+    (a (2, 3) ``qx`` was paired with a (6,) ``qy``) or NaN points (which have no place to clamp to)."""
     img = np.asarray(image, dtype=np.float64)
+    if img.ndim < 2 or min(img.shape[-2:]) < 1:
+        raise ValueError(f"image must be (..., H, W) with H, W >= 1, got shape {img.shape}")
+    qx, qy = np.asarray(qx, np.float64), np.asarray(qy, np.float64)
+    if qx.shape != qy.shape:
+        raise ValueError(f"qx and qy must have one shape, got {qx.shape} and {qy.shape}")
+    if np.isnan(qx).any() or np.isnan(qy).any():
+        raise ValueError(f"qx / qy hold {int(np.isnan(qx).sum() + np.isnan(qy).sum())} NaN value(s)")
     h, w = img.shape[-2:]
     lead = img.shape[:-2]
     flat = img.reshape(-1, h, w)
-    xs = np.clip(np.asarray(qx, np.float64), 0.0, w - 1.0).ravel()
-    ys = np.clip(np.asarray(qy, np.float64), 0.0, h - 1.0).ravel()
+    if flat.shape[0] == 0:  # (an empty leading axis: np.stack of no samples failed)
+        return np.zeros(lead + qx.shape)
+    xs = np.clip(qx, 0.0, w - 1.0).ravel()
+    ys = np.clip(qy, 0.0, h - 1.0).ravel()
     out = np.stack([sample(flat, xs, ys, np.full(xs.size, c)) for c in range(flat.shape[0])])
-    return out.reshape(*lead, *np.shape(qx))
+    return out.reshape(lead + qx.shape)  # (0-d points: reshape(*(), *()) was a TypeError)
 
 
 @dataclass(frozen=True, eq=False)

@@ -34,6 +34,25 @@ def test_sample_bilinear_by_hand():
                                [[W * (H - 1)], [-W * (H - 1)]])
 
 
+def test_sample_bilinear_of_bad_or_odd_shapes():
+    """A 1-D or empty image was a bare unpacking or reshape error, points of two shapes were paired silently
+    (a (2, 3) qx with a (6,) qy), NaN points were named xw; one point (0-d) was a TypeError of reshape, an
+    empty leading axis one of np.stack."""
+    img = np.arange(H * W, dtype=np.float64).reshape(H, W)
+    for bad in (np.ones(5), np.zeros((0, 3)), np.zeros((2, 3, 0))):
+        with pytest.raises(ValueError, match=r"image must be \(\.\.\., H, W\) with H, W >= 1"):
+            sample_bilinear(bad, np.array([0.0]), np.array([0.0]))
+    with pytest.raises(ValueError, match=r"qx and qy must have one shape, got \(2, 3\) and \(6,\)"):
+        sample_bilinear(img, np.zeros((2, 3)), np.zeros(6))
+    with pytest.raises(ValueError, match="qx / qy hold 1 NaN"):
+        sample_bilinear(img, np.array([1.0]), np.array([np.nan]))
+    assert sample_bilinear(img, 3.25, 2.75) == pytest.approx(W * 2.75 + 3.25)
+    assert sample_bilinear(np.zeros((0, H, W)), np.zeros(4), np.zeros(4)).shape == (0, 4)
+    a = np.ascontiguousarray(img.T)[::-1]  # (non-contiguous views and read-only arrays are fine)
+    a.setflags(write=False)
+    assert sample_bilinear(a[::-1].T, 3.25, 2.75) == pytest.approx(W * 2.75 + 3.25)
+
+
 def test_flow_through_the_inverse_jacobian_and_depth_resampled():
     mx, my = _affine_maps()
     rng = np.random.default_rng(0)
