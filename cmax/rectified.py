@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .events import Events
+from .events import Events, _number, _whole_size
 from .loss_kernels import sample
 
 __all__ = ["RawGrid", "RectifiedEventSource", "RectifiedSolver", "sample_bilinear"]
@@ -100,8 +100,8 @@ class RawGrid:
     def __post_init__(self) -> None:
         mx = np.asarray(self.map_x, dtype=np.float64)
         my = np.asarray(self.map_y, dtype=np.float64)
-        if mx.ndim != 2 or mx.shape != my.shape:
-            raise ValueError(f"map_x and map_y must both be (H, W), got {mx.shape} and {my.shape}")
+        if mx.ndim != 2 or mx.shape != my.shape or min(mx.shape) < 2:  # (np.gradient's own error under 2)
+            raise ValueError(f"map_x and map_y must both be (H, W), H, W >= 2, got {mx.shape} and {my.shape}")
         a, b = np.gradient(mx, axis=1), np.gradient(mx, axis=0)  # dqx/dx, dqx/dy
         c, d = np.gradient(my, axis=1), np.gradient(my, axis=0)  # dqy/dx, dqy/dy
         det = a * d - b * c
@@ -116,11 +116,14 @@ class RawGrid:
             object.__setattr__(self, "depth_ratio", ratio)
         # J^-1 = [[d, -b], [-c, a]] / det; zero where the map has no finite, invertible entry
         object.__setattr__(self, "_jinv", (d * inv, -b * inv, -c * inv, a * inv, ok))
-        ox, oy = (float(v) for v in self.offset)
-        size = mx.shape if self.canvas_size is None else tuple(int(v) for v in self.canvas_size)
-        if not (np.isfinite(ox) and np.isfinite(oy)) or len(size) != 2 or min(size) < 1:
+        # two real numbers and two positive whole ones (int() truncated a canvas of 4.7 rows, took "4" and True;
+        # a scalar or a pair of three was a bare unpacking error, NaN / inf int()'s)
+        offset = [_number(v, "offset") for v in self.offset] if np.ndim(self.offset) == 1 else []
+        size = mx.shape if self.canvas_size is None else _whole_size(self.canvas_size)
+        if len(offset) != 2 or not np.all(np.isfinite(offset)) or size is None:
             raise ValueError(f"offset must be 2 finite numbers and canvas_size (H, W) positive, got "
                              f"{self.offset} and {self.canvas_size}")
+        ox, oy = offset
         object.__setattr__(self, "offset", (ox, oy))
         object.__setattr__(self, "canvas_size", size)
         # each raw pixel's point on the canvas
@@ -249,8 +252,8 @@ class RectifiedSolver:
 
     def __call__(self, events: Events, t0_s: float, t1_s: float, sensor_size=None, **kwargs):
         # (the raw sensor's size is asked of the raw grid; the solver gets the canvas's)
-        if sensor_size is not None and tuple(sensor_size) != self._grid.shape:
-            raise ValueError(f"the events' sensor is {tuple(sensor_size)}, the maps are {self._grid.shape}")
+        if sensor_size is not None and _whole_size(sensor_size) != self._grid.shape:  # (an int: tuple()'s error)
+            raise ValueError(f"the events' sensor is {sensor_size!r}, the maps are {self._grid.shape}")
         canvas = None if sensor_size is None else self._grid.canvas_shape
         return self.to_raw(self.solver(self.rectify(events), t0_s, t1_s, canvas, **kwargs))
 

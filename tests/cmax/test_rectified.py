@@ -92,6 +92,25 @@ def test_non_finite_map_entries_give_zero_flow_and_bad_shapes_fail():
         RectifiedSolver(None, None, mx, my[:-1])
 
 
+def test_bad_grid_settings_are_named():
+    """A canvas_size of (4.7, 6.2) was truncated, ("12", "16") and (True, 16) taken, NaN / inf int()'s own
+    errors; an offset of three, one or a scalar a bare unpacking error, a string float()'s; maps of one row
+    np.gradient's 'too small' error; a sensor_size of one int tuple()'s TypeError."""
+    mx, my = _affine_maps()
+    for canvas in ((12.7, 16.2), ("12", "16"), (True, 16), (np.nan, 16), (np.inf, 16), 12, (12, 16, 2), (0, 16)):
+        with pytest.raises(ValueError, match="canvas_size"):
+            RectifiedSolver(None, None, mx, my, canvas_size=canvas)
+    for offset in ((1.0, 2.0, 3.0), (1.0,), 1.0, ("a", 0.0), (np.nan, 0.0), (True, 0.0)):
+        with pytest.raises((ValueError, TypeError), match="offset"):
+            RectifiedSolver(None, None, mx, my, offset=offset)
+    with pytest.raises(ValueError, match=r"H, W >= 2, got \(1, 16\)"):
+        RectifiedSolver(None, None, mx[:1], my[:1])
+    wrap = RectifiedSolver(None, None, mx, my, offset=np.array([1.0, 2.0]), canvas_size=(12.0, 16.0))
+    assert wrap._grid.offset == (1.0, 2.0) and wrap._grid.canvas_shape == (12, 16)  # (whole floats, arrays: fine)
+    with pytest.raises(ValueError, match="the events' sensor is 12, the maps are"):
+        wrap(None, 0.0, 1.0, 12)
+
+
 @dataclasses.dataclass(frozen=True)
 class _Rigid:
     flow_px_per_s: np.ndarray
