@@ -161,6 +161,8 @@ class RawGrid:
         """A depth (..., H, W) already on the raw grid but as the rectified camera's z, as the raw camera's
         z (times ``depth_ratio``; unchanged without one)."""
         a = np.asarray(depth_raw_grid)
+        if a.shape[-2:] != self.shape:  # (a (W,) row was broadcast against the ratio, unsaid)
+            raise ValueError(f"the depth is {a.shape}, the raw grid is {self.shape}")
         return a if self.depth_ratio is None else (a * self.depth_ratio).astype(a.dtype)
 
     def flow(self, flow: np.ndarray) -> np.ndarray:
@@ -197,7 +199,8 @@ class RawGrid:
             flow: (2, Hc, Wc) rectified flow on the canvas (px per unit of time of ``w``).
             camera: the rectified camera (:class:`cmax.camera.PinholeCamera`) of ``flow``'s canvas (its
                 principal point the canvas's).
-            w: (3,) angular velocity; not finite (no rotation estimated): :meth:`flow`.
+            w: (3,) angular velocity; not finite (no rotation estimated): :meth:`flow`. Another shape is a
+                ValueError (it was taken as no rotation).
         """
         from .motion_models import rotation_basis
 
@@ -205,7 +208,9 @@ class RawGrid:
         if f.shape != (2, *self.canvas_shape):
             raise ValueError(f"the flow is {f.shape}, the rectified canvas is {self.canvas_shape}")
         w = np.asarray(w, np.float64).ravel()
-        if w.shape != (3,) or not np.all(np.isfinite(w)):
+        if w.shape != (3,):
+            raise ValueError(f"w must be the (3,) angular velocity, got shape {np.shape(w)}")
+        if not np.all(np.isfinite(w)):
             return self.flow(f)
         h, wd = self.canvas_shape
         fq = sample_bilinear(f.astype(np.float64), self._qx, self._qy)

@@ -187,6 +187,15 @@ def test_beyond_the_image_the_translation_s_part_stays_the_border_s():
     np.testing.assert_array_equal(grid.rotating_flow(flow, cam, np.full(3, np.nan)), grid.flow(flow))
     with pytest.raises(ValueError, match="rectified canvas is"):
         grid.rotating_flow(flow[:, :-1], cam, w)
+    # a w of another shape was taken as no rotation, a depth of another shape broadcast against the ratio
+    for bad in (w[:2], np.concatenate([w, w])):
+        with pytest.raises(ValueError, match=r"w must be the \(3,\) angular velocity"):
+            grid.rotating_flow(flow, cam, bad)
+    ratio = RawGrid(mx, my, np.full((H, W), 1.01))
+    np.testing.assert_allclose(ratio.depth(np.ones((3, H, W))), 1.01)
+    for bad in (np.ones(W), np.ones((H - 1, W))):
+        with pytest.raises(ValueError, match=r"the depth is .*, the raw grid is \(12, 16\)"):
+            ratio.depth(bad)
 
 
 def test_a_canvas_larger_than_the_image_with_an_offset():
