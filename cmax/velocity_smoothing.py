@@ -44,6 +44,7 @@ from tqdm import tqdm
 
 from . import interrupts
 from .driver import POST_PROCESSING_KEY
+from .events import _number
 from .result_file import read_result, update_result
 
 __all__ = ["LOSS_RAW_KEY", "RAW_KEY", "REFINED_KEY", "ROTATION_RAW_KEY", "smooth_result_velocities",
@@ -65,14 +66,25 @@ REFINED_KEY = "smoothing_refined"
 def smooth_velocities(t_s, velocity, ok, sigma_s: float, *, unit: bool = False) -> np.ndarray:
     """Gaussian-weighted means (module docstring) of ``velocity`` (K, 3) over the windows centred at
     ``t_s`` (K,) seconds; ``ok`` (K,) bool selects the windows that take part and change; ``unit``: the
-    means renormalised to unit length (monocular directions). Returns a new (K, 3) float64 array."""
-    t = np.asarray(t_s, dtype=np.float64).reshape(-1)
-    v = np.asarray(velocity, dtype=np.float64)
-    ok = np.asarray(ok, dtype=bool).reshape(-1)
+    means renormalised to unit length (monocular directions). Returns a new (K, 3) float64 array.
+
+    ``ok`` holds bools (or 0 / 1): 0.5 or NaN, or the string "False", were taken as True. Complex ``t_s`` or
+    ``velocity`` are a ValueError (their imaginary parts were dropped)."""
+    raw = {"t_s": np.asarray(t_s), "velocity": np.asarray(velocity), "ok": np.asarray(ok)}
+    for name, a in raw.items():
+        if a.dtype.kind not in ("biuf" if name == "ok" else "iuf"):
+            raise ValueError(f"{name} must hold {'bools' if name == 'ok' else 'real numbers'}, got {a.dtype} values")
+    if raw["ok"].dtype != np.bool_ and not np.all((raw["ok"] == 0) | (raw["ok"] == 1)):
+        raise ValueError(f"ok must hold bools (or 0 / 1), got values {np.unique(raw['ok'])[:6].tolist()}")
+    t = raw["t_s"].astype(np.float64).reshape(-1)
+    v = raw["velocity"].astype(np.float64)
+    ok = raw["ok"].astype(bool).reshape(-1)
     if v.shape != (t.size, 3) or ok.shape != t.shape:
         raise ValueError(f"need t_s (K,), velocity (K, 3) and ok (K,), got {t.shape}, {v.shape}, {ok.shape}")
-    if not (np.isfinite(sigma_s) and sigma_s > 0):
+    sigma = _number(sigma_s, "sigma_s")  # (a string or None reached numpy's isfinite)
+    if not (np.isfinite(sigma) and sigma > 0):
         raise ValueError(f"sigma_s must be a positive number of seconds, got {sigma_s}")
+    sigma_s = sigma
     use = ok & np.all(np.isfinite(v), axis=1) & np.isfinite(t)
     out = v.copy()
     idx = np.flatnonzero(use)

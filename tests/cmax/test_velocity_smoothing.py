@@ -64,6 +64,23 @@ def test_bad_arguments():
         smooth_velocities([0.0], [[1.0, 0, 0]], [True], 0.0)
     with pytest.raises(ValueError, match=r"need t_s \(K,\), velocity \(K, 3\)"):
         smooth_velocities([0.0, 1.0], [[1.0, 0, 0]], [True, True], 0.1)
+    # ok of 0.5, NaN or "False" was taken as True; complex times or velocities lost their imaginary parts; a
+    # string or None sigma reached numpy's isfinite
+    t, v = [0.0, 1.0], [[1.0, 0, 0], [0.0, 1.0, 0]]
+    for bad in ([0.5, 1.0], [np.nan, 1.0], [2, 0]):
+        with pytest.raises(ValueError, match=r"ok must hold bools \(or 0 / 1\), got values"):
+            smooth_velocities(t, v, bad, 1.0)
+    with pytest.raises(ValueError, match="ok must hold bools, got <U5 values"):
+        smooth_velocities(t, v, ["False", "True"], 1.0)
+    with pytest.raises(ValueError, match="velocity must hold real numbers, got complex128"):
+        smooth_velocities(t, np.array(v) + 1j, [True, True], 1.0)
+    with pytest.raises(ValueError, match="t_s must hold real numbers, got <U1"):
+        smooth_velocities(["0", "1"], v, [True, True], 1.0)
+    for bad in ("1.0", None, True, np.array([1.0, 2.0])):
+        with pytest.raises(TypeError, match="sigma_s must be a real number"):
+            smooth_velocities(t, v, [True, True], bad)
+    # 0 / 1 integers and floats are fine, as are integer times
+    np.testing.assert_array_equal(smooth_velocities([0, 1], v, [1.0, 0.0], 10.0), v)
 
 
 def _result(path, k=6, unit="m/s", extras=None):
