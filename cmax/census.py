@@ -15,23 +15,32 @@ from __future__ import annotations
 
 import numpy as np
 
+from .events import _number
+
 __all__ = ["census_offsets", "census_transform", "soft_census_transform", "soft_census_vjp"]
 
 
-def census_offsets(window: int) -> list[tuple[int, int]]:
-    """(dy, dx) offsets of the descriptor's channels, row-major, centre excluded."""
+def _window(window) -> int:
+    """``window`` as an int: a TypeError unless an integer, a ValueError unless odd and >= 3."""
+    window = _number(window, "census window", integer=True)
     if window < 3 or window % 2 != 1:
         raise ValueError(f"census window must be an odd integer >= 3, got {window}")
-    r = window // 2
+    return window
+
+
+def census_offsets(window: int) -> list[tuple[int, int]]:
+    """(dy, dx) offsets of the descriptor's channels, row-major, centre excluded (``window``: an integer, else a
+    TypeError; a string was a bare comparison error, 3.0 range()'s)."""
+    r = _window(window) // 2
     return [(dy, dx) for dy in range(-r, r + 1) for dx in range(-r, r + 1) if (dy, dx) != (0, 0)]
 
 
 def _differences(image: np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray]:
+    r = _window(window) // 2  # (checked before it is used)
     img = np.asarray(image, dtype=np.float64)
     if img.ndim != 2:
         raise ValueError(f"image must have shape (H, W), got {img.shape}")
     h, w = img.shape
-    r = window // 2
     padded = np.pad(img, r, mode="constant")
     valid = np.pad(np.ones_like(img), r, mode="constant")
     offs = census_offsets(window)
@@ -44,6 +53,14 @@ def _differences(image: np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray
     return d, mask
 
 
+def _beta(beta) -> float:
+    """``beta`` as a float: a TypeError unless a real number, a ValueError unless > 0 (NaN fails it)."""
+    beta = _number(beta, "beta")
+    if not beta > 0:
+        raise ValueError(f"beta must be > 0, got {beta}")
+    return beta
+
+
 def census_transform(image: np.ndarray, window: int = 7) -> np.ndarray:
     """Hard census descriptor sign(I(q + k) - I(q)), (w*w - 1, H, W)."""
     d, _ = _differences(image, window)
@@ -52,14 +69,15 @@ def census_transform(image: np.ndarray, window: int = 7) -> np.ndarray:
 
 def soft_census_transform(image: np.ndarray, window: int = 7, beta: float = 0.1) -> np.ndarray:
     """Soft census descriptor d / sqrt(d^2 + beta^2), (w*w - 1, H, W)."""
-    if not beta > 0:
-        raise ValueError(f"beta must be > 0, got {beta}")
+    beta = _beta(beta)
     d, _ = _differences(image, window)
     return d / np.sqrt(d * d + beta * beta)
 
 
 def soft_census_vjp(image: np.ndarray, grad_out: np.ndarray, window: int = 7, beta: float = 0.1) -> np.ndarray:
-    """Gradient with respect to the image of ``sum(grad_out * soft_census_transform(image))``."""
+    """Gradient with respect to the image of ``sum(grad_out * soft_census_transform(image))`` (``beta`` > 0, as
+    the transform's: 0 gave NaN, a negative one the gradient of its absolute value)."""
+    beta = _beta(beta)
     d, mask = _differences(image, window)
     g = np.asarray(grad_out, dtype=np.float64)
     if g.shape != d.shape:

@@ -83,3 +83,17 @@ def test_bad_input():
         soft_census_vjp(img, np.zeros((8, 4, 5)), 3)
     with pytest.raises(ValueError, match="odd integer"):
         census_transform(img, 4)
+    # the vjp's beta as the transform's (0 gave NaN, -0.1 the gradient of beta = 0.1, NaN NaN)
+    for bad in (0.0, -0.1, np.nan):
+        with pytest.raises(ValueError, match="beta must be > 0"):
+            soft_census_vjp(img, np.zeros((8, 4, 4)), 3, bad)
+    for bad in ("0.1", True, np.array([0.1, 0.2])):
+        with pytest.raises(TypeError, match="beta must be a real number"):
+            soft_census_transform(img, 3, bad)
+        with pytest.raises(TypeError, match="beta must be a real number"):
+            soft_census_vjp(img, np.zeros((8, 4, 4)), 3, bad)
+    # a window that is no integer (a string was a bare comparison error, 3.0 range()'s, True was 1)
+    for bad in ("3", 3.0, True, np.nan):
+        with pytest.raises(TypeError, match="census window must be an integer"):
+            census_transform(img, bad)
+    assert census_transform(img, np.int64(3)).shape == (8, 4, 4)
