@@ -123,16 +123,23 @@ def fit_rigid_to_flow(camera: PinholeCamera, x, y, du, dv, weights=None, *, num_
         num_directions: directions of the first search (:func:`sphere_directions`).
         refine_rounds, refine_steps: tangent-grid refinements (``refine_steps`` per axis; the half-width
             starts at 2.5 times the first search's spacing and shrinks by 3 each round).
+
+    Raises TypeError for a ``camera`` that is no :class:`cmax.camera.PinholeCamera`, ValueError for points that
+    are not 1-D of one length, fewer than 6 or not finite.
     """
+    if not isinstance(camera, PinholeCamera):  # (an AttributeError inside the motion bases)
+        raise TypeError(f"camera must be a cmax.camera.PinholeCamera, got {type(camera).__name__}")
     x = np.asarray(x, np.float64)
     y = np.asarray(y, np.float64)
     fu = np.asarray(du, np.float64)
     fv = np.asarray(dv, np.float64)
-    n = x.shape[0]
-    if x.ndim != 1 or any(a.shape != (n,) for a in (y, fu, fv)):
+    n = x.shape[0] if x.ndim == 1 else -1  # (0-d points: an IndexError)
+    if n < 0 or any(a.shape != (n,) for a in (y, fu, fv)):
         raise ValueError("x, y, du, dv must be 1-D arrays of one length")
     if n < 6:
         raise ValueError(f"a rigid fit needs at least 6 points, got {n}")
+    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):  # (numba's LinAlgError of the 3 x 3 solve)
+        raise ValueError("the points x, y must be finite")
     c = np.ones(n) if weights is None else np.asarray(weights, np.float64)
     if c.shape != (n,) or np.any(c < 0) or not np.all(np.isfinite(c)) or not c.sum() > 0:
         raise ValueError("weights must be (N,) finite, non-negative and not all zero")

@@ -73,3 +73,22 @@ def test_bad_input(kwargs, match):
     weights = None if "weights" not in kwargs else np.full(n, kwargs["weights"])
     with pytest.raises(ValueError, match=match):
         fit_rigid_to_flow(CAM, x, y, du, np.zeros(n), weights)
+
+
+def test_bad_camera_and_points_are_named():
+    """A camera that is none was an AttributeError inside the motion bases, 0-d points an IndexError, NaN / inf
+    points numba's LinAlgError of the 3 x 3 solve ("Array must not contain infs or NaNs")."""
+    x, y = np.linspace(0, 300, 10), np.linspace(0, 200, 10)
+    zero = np.zeros(10)
+    for bad in (None, np.eye(3)):
+        with pytest.raises(TypeError, match="camera must be a cmax.camera.PinholeCamera"):
+            fit_rigid_to_flow(bad, x, y, zero, zero)
+    with pytest.raises(ValueError, match="1-D arrays of one length"):
+        fit_rigid_to_flow(CAM, 1.0, 1.0, 1.0, 1.0)
+    for value in (np.nan, np.inf):
+        bad = x.copy()
+        bad[3] = value
+        with pytest.raises(ValueError, match="the points x, y must be finite"):
+            fit_rigid_to_flow(CAM, bad, y, zero, zero)
+        with pytest.raises(ValueError, match="the points x, y must be finite"):
+            fit_rigid_to_flow(CAM, x, bad, zero, zero)
