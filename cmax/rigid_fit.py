@@ -27,6 +27,7 @@ import numpy as np
 from numba import njit
 
 from .camera import PinholeCamera
+from .events import _number
 from .motion_models import rotation_basis, translation_basis
 
 __all__ = ["RigidFit", "fit_rigid_to_flow", "sphere_directions"]
@@ -44,9 +45,19 @@ class RigidFit:
     rms: float
 
 
+def _count(value, name: str, least: int) -> int:
+    """``value`` as an int >= ``least``: a TypeError naming ``name`` unless an integer, a ValueError below it."""
+    count = _number(value, name, integer=True)
+    if count < least:
+        raise ValueError(f"{name} must be >= {least}, got {count}")
+    return count
+
+
 def sphere_directions(n: int) -> np.ndarray:
     """(n, 3) unit vectors spread over the sphere (Fibonacci lattice; deterministic); 26 gives the
-    cube's face, edge and corner directions instead."""
+    cube's face, edge and corner directions instead. ``n``: an integer >= 1 (0 or less gave no direction, 5.5
+    six of a lattice of 5.5, a string numpy's arange error)."""
+    n = _count(n, "n", 1)
     if n == 26:
         d = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)
                       if (a, b, c) != (0, 0, 0)], dtype=np.float64)
@@ -124,9 +135,13 @@ def fit_rigid_to_flow(camera: PinholeCamera, x, y, du, dv, weights=None, *, num_
         refine_rounds, refine_steps: tangent-grid refinements (``refine_steps`` per axis; the half-width
             starts at 2.5 times the first search's spacing and shrinks by 3 each round).
 
-    Raises TypeError for a ``camera`` that is no :class:`cmax.camera.PinholeCamera`, ValueError for points that
-    are not 1-D of one length, fewer than 6 or not finite.
+    Raises TypeError for a ``camera`` that is no :class:`cmax.camera.PinholeCamera` and counts that are no
+    integers, ValueError for points that are not 1-D of one length, fewer than 6 or not finite, and
+    ``num_directions`` < 1, ``refine_rounds`` < 0 or ``refine_steps`` < 2 (they were clipped to those, unsaid).
     """
+    num_directions = _count(num_directions, "num_directions", 1)
+    refine_rounds = _count(refine_rounds, "refine_rounds", 0)
+    refine_steps = _count(refine_steps, "refine_steps", 2)
     if not isinstance(camera, PinholeCamera):  # (an AttributeError inside the motion bases)
         raise TypeError(f"camera must be a cmax.camera.PinholeCamera, got {type(camera).__name__}")
     x = np.asarray(x, np.float64)
@@ -154,12 +169,14 @@ def fit_rigid_to_flow(camera: PinholeCamera, x, y, du, dv, weights=None, *, num_
         _direction_scores(np.ascontiguousarray(dirs, np.float64), au, av, bu, bv, fu, fv, c, out, w)
         return out, w
 
-    first = sphere_directions(max(1, int(num_directions)))
+    first = sphere_directions(num_directions)
     r, _ = score(first)
     d = first[int(np.argmin(r))]
     step = 2.5 * np.sqrt(4.0 * np.pi / first.shape[0])
-    for _ in range(max(0, refine_rounds)):
-        cand = _tangent_grid(d, step, max(2, refine_steps))
+    for _ in range(refine_rounds):
+        if step == 0.0:  # (underflowed, after about 680 rounds: every later grid is d itself; 10**9 rounds hung)
+            break
+        cand = _tangent_grid(d, step, refine_steps)
         r, _ = score(cand)
         d = cand[int(np.argmin(r))]
         step /= 3.0

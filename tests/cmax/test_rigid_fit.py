@@ -5,7 +5,7 @@ import pytest
 
 from cmax.camera import PinholeCamera
 from cmax.motion_models import rotation_basis, translation_basis
-from cmax.rigid_fit import fit_rigid_to_flow
+from cmax.rigid_fit import fit_rigid_to_flow, sphere_directions
 
 SHAPE = (260, 346)
 CAM = PinholeCamera(226.0, 226.0, 173.0, 130.0, SHAPE)
@@ -92,3 +92,28 @@ def test_bad_camera_and_points_are_named():
             fit_rigid_to_flow(CAM, bad, y, zero, zero)
         with pytest.raises(ValueError, match="the points x, y must be finite"):
             fit_rigid_to_flow(CAM, x, bad, zero, zero)
+
+
+def test_counts_that_are_no_counts_are_named():
+    """num_directions, refine_rounds and refine_steps below their least were clipped to it (0 directions made
+    one), fractions truncated or range()'s TypeError, strings int()'s or a comparison's error; 10**9 rounds
+    ran on long after the grid's step had underflowed to 0 (a hang). sphere_directions(0) gave no direction."""
+    rng = np.random.default_rng(3)
+    x, y = rng.uniform(0, 346, 40), rng.uniform(0, 260, 40)
+    du, dv = rng.normal(size=40), rng.normal(size=40)
+    for name, least in (("num_directions", 1), ("refine_rounds", 0), ("refine_steps", 2)):
+        with pytest.raises(ValueError, match=f"{name} must be >= {least}, got {least - 1}"):
+            fit_rigid_to_flow(CAM, x, y, du, dv, **{name: least - 1})
+        for bad in (2.5, "7", True):
+            with pytest.raises(TypeError, match=f"{name} must be an integer"):
+                fit_rigid_to_flow(CAM, x, y, du, dv, **{name: bad})
+    for bad in (0, -3):
+        with pytest.raises(ValueError, match="n must be >= 1"):
+            sphere_directions(bad)
+    with pytest.raises(TypeError, match="n must be an integer"):
+        sphere_directions(5.5)
+    # rounds past the step's underflow change nothing (and end)
+    many = fit_rigid_to_flow(CAM, x, y, du, dv, num_directions=20, refine_rounds=10**9, refine_steps=3)
+    some = fit_rigid_to_flow(CAM, x, y, du, dv, num_directions=20, refine_rounds=800, refine_steps=3)
+    np.testing.assert_array_equal(many.direction, some.direction)
+    assert sphere_directions(np.int64(26)).shape == (26, 3)
