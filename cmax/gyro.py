@@ -26,6 +26,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .events import _number
+
 __all__ = ["GyroError", "GyroRotation", "NO_GYRO", "estimate_bias", "still_start"]
 
 #: Status of a window the gyroscope's samples do not cover.
@@ -49,11 +51,14 @@ class GyroRotation:
     """
 
     def __init__(self, gyro, ts, rotation=None, bias=None, time_shift_s: float = 0.0) -> None:
-        g = np.asarray(gyro, dtype=np.float64)
+        g, t = np.asarray(gyro), np.asarray(ts)
+        for name, a in (("gyro", g), ("ts", t)):  # (numeric strings were read, complex parts dropped, bools 0 / 1)
+            if a.dtype.kind not in "iuf":
+                raise GyroError(f"{name}: expected real numbers, got {a.dtype} values")
+        g, t = g.astype(np.float64, copy=False), t.astype(np.float64, copy=False)
         if g.ndim != 2 or g.shape[1] not in (3, 6):
             raise GyroError(f"gyro: expected (K, 3) rates or (K, 6) IMU rows, got shape {g.shape}")
         g = g[:, -3:]
-        t = np.asarray(ts, dtype=np.float64)
         if t.shape != (g.shape[0],):
             raise GyroError(f"ts: expected ({g.shape[0]},) times, one per gyro sample, got shape {t.shape}")
         if g.shape[0] < 2:
@@ -73,7 +78,7 @@ class GyroRotation:
         b = np.zeros(3) if bias is None else np.asarray(bias, dtype=np.float64)
         if b.shape != (3,) or not np.all(np.isfinite(b)):
             raise GyroError(f"bias: expected three finite rad/s values, got {bias!r}")
-        shift = float(time_shift_s)
+        shift = _number(time_shift_s, "time_shift_s")  # (float() read the string "0.1", True as 1 s)
         if not np.isfinite(shift):
             raise GyroError(f"time_shift_s must be finite, got {time_shift_s!r}")
         self.rotation, self.bias, self.time_shift_s = R, b, shift
@@ -95,14 +100,15 @@ class GyroRotation:
         return self._integral[i] + self._rate[i] * dt + 0.5 * slope * dt * dt
 
     def covers(self, t0_s: float, t1_s: float) -> bool:
-        """Whether the samples span ``[t0_s, t1_s]`` (camera clock)."""
-        a, b = float(t0_s) + self.time_shift_s, float(t1_s) + self.time_shift_s
+        """Whether the samples span ``[t0_s, t1_s]`` (camera clock; real numbers, else a TypeError)."""
+        a, b = _number(t0_s, "t0_s") + self.time_shift_s, _number(t1_s, "t1_s") + self.time_shift_s
         return bool(self.ts[0] <= a and b <= self.ts[-1])
 
     def __call__(self, t0_s: float, t1_s: float) -> np.ndarray | None:
         """The mean rate (3,) rad/s over ``[t0_s, t1_s]`` (camera clock; ``t1_s > t0_s``), None where the
-        samples do not cover the window; at ``t1_s == t0_s`` the rate there."""
-        a, b = float(t0_s) + self.time_shift_s, float(t1_s) + self.time_shift_s
+        samples do not cover the window; at ``t1_s == t0_s`` the rate there. Bounds that are no real numbers are
+        a TypeError (float() read the string "0.1", True as 1 s)."""
+        a, b = _number(t0_s, "t0_s") + self.time_shift_s, _number(t1_s, "t1_s") + self.time_shift_s
         if not (np.isfinite(a) and np.isfinite(b)):  # (NaN was reported as 'window end before its start')
             raise GyroError(f"window bounds must be finite, got [{t0_s!r}, {t1_s!r}]")
         if not b >= a:
@@ -119,8 +125,10 @@ class GyroRotation:
         """The bias of a span the camera is known to be still in (a recording's start): the raw samples' mean
         (3,) rad/s, IMU frame, over ``[t0_s, t1_s]`` in seconds from the first sample (IMU clock), the norm of
         their per-axis standard deviation (a camera that moved there shows in it) and their count.
-        GyroError naming the span where it holds fewer than ``min_samples`` samples."""
-        a, b = float(t0_s), float(t1_s)
+        GyroError naming the span where it holds fewer than ``min_samples`` samples (TypeError for bounds that are
+        no real numbers, a ``min_samples`` that is no integer)."""
+        a, b = _number(t0_s, "t0_s"), _number(t1_s, "t1_s")
+        min_samples = _number(min_samples, "min_samples", integer=True)  # (NaN was int()'s ValueError)
         if not (np.isfinite(a) and np.isfinite(b) and 0.0 <= a < b):
             raise GyroError(f"still span [{t0_s!r}, {t1_s!r}] s: expected 0 <= T0 < T1 (seconds from the IMU's "
                             "first sample)")

@@ -79,6 +79,25 @@ def test_bad_samples_and_settings():
     for bounds in ((float("nan"), 0.4), (0.1, float("nan")), (0.1, float("inf"))):  # (NaN: 'before its start')
         with pytest.raises(GyroError, match="window bounds must be finite"):
             GyroRotation(ok, ts)(*bounds)
+    # samples that are no real numbers: numeric strings were read, complex parts dropped, bools taken as 0 / 1
+    for name, args in (("gyro", (ok.astype(str), ts)), ("gyro", (ok + 1j, ts)), ("gyro", (ok > 0, ts)),
+                       ("ts", (ok, ts.astype(str))), ("gyro", (ok.astype(object), ts))):
+        with pytest.raises(GyroError, match=f"{name}: expected real numbers, got"):
+            GyroRotation(*args)
+    # settings and bounds that are no real numbers (float() read "0.1" and True; None and arrays were its errors)
+    for bad in ("0.1", True, None, np.array([0.1, 0.2])):
+        with pytest.raises(TypeError, match="time_shift_s must be a real number"):
+            GyroRotation(ok, ts, time_shift_s=bad)
+        with pytest.raises(TypeError, match="t0_s must be a real number"):
+            GyroRotation(ok, ts)(bad, 0.5)
+        with pytest.raises(TypeError, match="t1_s must be a real number"):
+            GyroRotation(ok, ts).covers(0.1, bad)
+        with pytest.raises(TypeError, match="t0_s must be a real number"):
+            GyroRotation(ok, ts).still_bias(bad, 0.5)
+    for bad in (np.nan, "ten", 2.5):
+        with pytest.raises(TypeError, match="min_samples must be an integer"):
+            GyroRotation(ok, ts).still_bias(0.0, 1.0, bad)
+    assert GyroRotation(ok.astype(np.int64), np.arange(5))(1, 3).tolist() == [0.0, 0.0, 0.0]  # (integers: fine)
 
 
 def _box_scene():
