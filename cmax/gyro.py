@@ -165,8 +165,17 @@ def estimate_bias(gyro: GyroRotation, windows, vision_rates, with_error: bool = 
     window, which has no scatter to measure). It does not
     see an error the vision rates share: on three of the four simulated monocular drives the estimate was
     2.3-4.1 times its standard error off (the fourth within it), the stereo ones within theirs."""
+    if not isinstance(gyro, GyroRotation):  # (an array was "object is not callable")
+        raise TypeError(f"gyro must be a GyroRotation, got {type(gyro).__name__}")
     rates = np.asarray(vision_rates, dtype=np.float64)
-    spans = list(windows)
+    try:  # (a scalar was "object is not iterable", a window of three a bare unpacking error)
+        spans = np.asarray(list(windows))
+    except (TypeError, ValueError):
+        spans = None
+    if spans is None or spans.dtype.kind not in "iuf" or (spans.size and spans.shape[1:] != (2,)):
+        got = type(windows).__name__ if spans is None else f"{spans.dtype} of shape {spans.shape}"
+        raise GyroError(f"windows: expected (t0_s, t1_s) pairs of real numbers, got {got}")
+    spans = spans.reshape(-1, 2).astype(np.float64)
     if rates.shape != (len(spans), 3):
         raise GyroError(f"vision_rates: expected ({len(spans)}, 3), one per window, got shape {rates.shape}")
     diffs = []

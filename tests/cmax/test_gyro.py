@@ -252,6 +252,16 @@ def test_bias_estimate_from_vision_rates():
         estimate_bias(gyro, [(2.5, 2.6)], [[0.0, 0.0, 0.0]])
     with pytest.raises(GyroError, match=r"vision_rates: expected \(2, 3\)"):
         estimate_bias(gyro, spans[:2], np.zeros((3, 3)))
+    # windows that are no (t0_s, t1_s) pairs were bare unpacking or iteration errors, a gyro that is none
+    # "object is not callable"
+    for bad in ([(0.1, 0.2, 0.3)], 5, [("a", "b")], [(0.1, 0.2), (0.3,)], [0.1, 0.2]):
+        with pytest.raises(GyroError, match=r"windows: expected \(t0_s, t1_s\) pairs of real numbers"):
+            estimate_bias(gyro, bad, np.zeros((1, 3)))
+    with pytest.raises(TypeError, match="gyro must be a GyroRotation, got ndarray"):
+        estimate_bias(np.zeros((3, 3)), spans[:1], vision[:1])
+    # an array of windows, a generator of them: as the list
+    np.testing.assert_array_equal(estimate_bias(gyro, np.array(spans), vision), estimate_bias(gyro, spans, vision))
+    np.testing.assert_array_equal(estimate_bias(gyro, iter(spans), vision), estimate_bias(gyro, spans, vision))
 
 
 def test_still_start_finds_a_still_span_and_no_other():
