@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .camera import PinholeCamera
 from .events import Events, _number, _whole_size
 from .loss_kernels import sample
 
@@ -204,6 +205,8 @@ class RawGrid:
         """
         from .motion_models import rotation_basis
 
+        if not isinstance(camera, PinholeCamera):  # (None was an AttributeError, and only where a point lay beyond)
+            raise TypeError(f"camera must be a cmax.camera.PinholeCamera, got {type(camera).__name__}")
         f = np.asarray(flow)
         if f.shape != (2, *self.canvas_shape):
             raise ValueError(f"the flow is {f.shape}, the rectified canvas is {self.canvas_shape}")
@@ -247,6 +250,8 @@ class RectifiedSolver:
     _grid: RawGrid = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
+        if self.camera is not None and not isinstance(self.camera, PinholeCamera):  # (an AttributeError per window)
+            raise TypeError(f"camera must be a cmax.camera.PinholeCamera or None, got {type(self.camera).__name__}")
         object.__setattr__(self, "_grid", RawGrid(self.map_x, self.map_y, self.depth_ratio, self.offset,
                                                   self.canvas_size))
 

@@ -143,6 +143,7 @@ def test_beyond_the_rectified_image_a_rotation_s_own_field():
     field at that point, not the border's."""
     from cmax.camera import PinholeCamera
     from cmax.motion_models import rigid_flow_dense
+    from cmax.rectified import RawGrid
 
     cam = PinholeCamera(14.0, 14.0, 7.3, 5.6, (H, W))
     mx, my, beyond = _magnifying_maps()
@@ -158,6 +159,13 @@ def test_beyond_the_rectified_image_a_rotation_s_own_field():
     assert err < 0.01 * np.abs(want).max()
     np.testing.assert_array_equal(out[:, ~beyond], clamped[:, ~beyond])  # inside the image nothing changes
     assert np.abs(clamped - want)[:, beyond].max() > 100 * err  # the border's flow is far off out there
+    # a camera that is none was an AttributeError, of rotating_flow only where a point lies beyond the canvas,
+    # of RectifiedSolver at its first window's result
+    for bad in (None, cam.K):
+        with pytest.raises(TypeError, match="camera must be a cmax.camera.PinholeCamera"):
+            RawGrid(mx, my).rotating_flow(res.flow_px_per_s, bad, w)
+    with pytest.raises(TypeError, match="camera must be a cmax.camera.PinholeCamera or None, got ndarray"):
+        RectifiedSolver(None, None, mx, my, camera=cam.K)
 
 
 def test_beyond_the_image_the_translation_s_part_stays_the_border_s():
