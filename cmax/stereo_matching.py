@@ -140,6 +140,9 @@ def ncc_cost_volume(left, right, max_disparity: int, radius) -> np.ndarray:
                          f"{max_disparity!r}")
     max_disparity = int(d)
     ry, rx = _radii(radius)
+    # a window reaching past the image from every pixel is the whole image's (and a radius of 2**63 was an
+    # OverflowError passing it to the kernel's int64)
+    ry, rx = min(ry, a.shape[1]), min(rx, a.shape[2])
     out = np.empty((max_disparity + 1,) + a.shape[1:])
     _cost_kernel(a, b, max_disparity, ry, rx, out)
     return out

@@ -23,6 +23,10 @@ def test_cost_volume_matches_naive():
     for radius in ((1, 3), (3, 1)):
         np.testing.assert_allclose(ncc_cost_volume(a, b, 6, radius), naive.ncc_cost_volume(a, b, 6, radius),
                                    atol=1e-9)
+    # radii past the 11 x 17 image: the whole image's window (2**63 - 1 was an OverflowError into the kernel)
+    whole = naive.ncc_cost_volume(a, b, 6, (11, 17))
+    for radius in ((12, 30), 2**63 - 1, (2**70, 2**63)):
+        np.testing.assert_allclose(ncc_cost_volume(a, b, 6, radius), whole, atol=1e-9)
 
 
 def _dots(shape, disparity, seed=0, n=3000):
