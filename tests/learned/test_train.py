@@ -125,6 +125,27 @@ def test_nan_stops_keeps_last_good_checkpoint_and_resume_recovers(straight, sim_
     assert _same_weights(run / "checkpoint.pt", tmp_path / "checkpoint.pt")
 
 
+def _raising_loss(exc, where: str):
+    """train's loss function raising ``exc`` in the step's ``where`` ("forward" or "backward") pass."""
+    real = train_mod._loss_fn
+
+    class RaiseBackward(torch.autograd.Function):
+        @staticmethod
+        def forward(ctx, x):
+            return x.clone()
+
+        @staticmethod
+        def backward(ctx, grad):
+            raise exc
+
+    def loss(flows, batch, config, step=0):
+        if where == "forward":
+            raise exc
+        out = real(flows, batch, config, step)
+        return {**out, "loss": RaiseBackward.apply(out["loss"])}
+    return loss
+
+
 def test_a_cuda_out_of_memory_step_is_named_with_its_batch_size_and_what_was_kept(straight, sim_file, tmp_path,
                                                                                   monkeypatch, capsys):
     """torch's CUDA out-of-memory error is a RuntimeError: cmax train printed torch's words alone, without the advice
@@ -135,24 +156,6 @@ def test_a_cuda_out_of_memory_step_is_named_with_its_batch_size_and_what_was_kep
     _, run = straight
     words = "CUDA out of memory. Tried to allocate 2.00 GiB. GPU 0 has a total capacity of 79.19 GiB"
 
-    real = train_mod._loss_fn
-
-    def forward(flows, batch, config, step=0):
-        raise torch.cuda.OutOfMemoryError(words)
-
-    class OutOfMemoryBackward(torch.autograd.Function):
-        @staticmethod
-        def forward(ctx, x):
-            return x.clone()
-
-        @staticmethod
-        def backward(ctx, grad):
-            raise torch.cuda.OutOfMemoryError(words)
-
-    def backward(flows, batch, config, step=0):
-        out = real(flows, batch, config, step)
-        return {**out, "loss": OutOfMemoryBackward.apply(out["loss"])}
-
     copy = tmp_path / "run"
     shutil.copytree(run, copy)
     message = (r"step 7: cpu ran out of memory with batch_size 2 \(CUDA out of memory\. Tried to allocate 2\.00 GiB\. "
@@ -160,7 +163,7 @@ def test_a_cuda_out_of_memory_step_is_named_with_its_batch_size_and_what_was_kep
                r"checkpoint.pt, step 6\)")
     for where in ("forward", "backward"):
         with monkeypatch.context() as m:
-            m.setattr(train_mod, "_loss_fn", forward if where == "forward" else backward)
+            m.setattr(train_mod, "_loss_fn", _raising_loss(torch.cuda.OutOfMemoryError(words), where))
             with pytest.raises(MemoryError, match=message) as e:
                 train(dataclasses.replace(CFG, steps=7), sim_file, copy, resume=True, progress=False)
             assert isinstance(e.value.__cause__, torch.cuda.OutOfMemoryError), where
@@ -187,24 +190,6 @@ def test_a_cpu_allocation_failure_in_a_step_is_a_memory_error_and_other_runtime_
              "allocate 70368744177664 bytes. Error code 12 (Cannot allocate memory)")
     windows = ("[enforce fail at C:\\actions-runner\\alloc_cpu.cpp:72] data. DefaultCPUAllocator: not enough memory: "
                "you tried to allocate 70368744177664 bytes.")
-    real = train_mod._loss_fn
-
-    def raising(exc, where):
-        class RaiseBackward(torch.autograd.Function):
-            @staticmethod
-            def forward(ctx, x):
-                return x.clone()
-
-            @staticmethod
-            def backward(ctx, grad):
-                raise exc
-
-        def loss(flows, batch, config, step=0):
-            if where == "forward":
-                raise exc
-            out = real(flows, batch, config, step)
-            return {**out, "loss": RaiseBackward.apply(out["loss"])}
-        return loss
 
     copy = tmp_path / "run"
     shutil.copytree(run, copy)
@@ -212,7 +197,7 @@ def test_a_cpu_allocation_failure_in_a_step_is_a_memory_error_and_other_runtime_
     for words, where in ((posix, "forward"), (posix, "backward"), (windows, "forward")):
         exc = RuntimeError(words)
         with monkeypatch.context() as m:
-            m.setattr(train_mod, "_loss_fn", raising(exc, where))
+            m.setattr(train_mod, "_loss_fn", _raising_loss(exc, where))
             with pytest.raises(MemoryError, match=r"^step 7: cpu ran out of memory with batch_size 2 \(\[enforce fail "
                                r".*DefaultCPUAllocator: .*\); a smaller batch_size \(or crop\) needs less; stopped, "
                                r"the last good checkpoint is kept \(.*checkpoint.pt, step 6\)$") as e:
@@ -231,7 +216,7 @@ def test_a_cpu_allocation_failure_in_a_step_is_a_memory_error_and_other_runtime_
         for where in ("forward", "backward"):
             exc = RuntimeError(words)
             with monkeypatch.context() as m:
-                m.setattr(train_mod, "_loss_fn", raising(exc, where))
+                m.setattr(train_mod, "_loss_fn", _raising_loss(exc, where))
                 with pytest.raises(RuntimeError) as e:
                     train(cfg, sim_file, copy, resume=True, progress=False)
             assert e.value is exc and not isinstance(e.value, MemoryError), (words, where)
