@@ -211,7 +211,7 @@ def test_timestamp_images_bad_shape_and_eps():
     ev = (np.ones(3), np.ones(3), np.linspace(0, 1, 3), np.array([1, 0, 1]), np.zeros(3), np.zeros(3), 0.5)
     assert timestamp_images(*ev, (4, 5))[0].shape == (2, 4, 5)
     for shape in ((-2, 4), (2.9, 4), (4,)):
-        with pytest.raises(ValueError, match="shape must be two positive integers"):
+        with pytest.raises(ValueError, match=r"shape must be \(height, width\), two positive integers"):
             timestamp_images(*ev, shape)
     with pytest.raises(ValueError, match="eps must be a finite number >= 0"):
         timestamp_images(*ev, (4, 5), eps=-1.0)
