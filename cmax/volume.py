@@ -178,7 +178,10 @@ def event_volume(events: Events, num_bins: int = 9, sensor_size: tuple[int, int]
     if needed > np.iinfo(np.intp).max:
         raise EventsError(f"{what}: beyond any memory")
     if n == 0:
-        return np.zeros((channels, height, width), dtype=np.float32)
+        try:  # (numpy's own MemoryError named neither argument)
+            return np.zeros((channels, height, width), dtype=np.float32)
+        except MemoryError as exc:
+            raise MemoryError(f"{what}: not enough memory") from exc
     # (float() read the string "0" as 0 s and True as 1 s)
     t0 = float(events.t[0]) if t0_s is None else _number(t0_s, "t0_s")
     t1 = float(events.t[-1]) if t1_s is None else _number(t1_s, "t1_s")

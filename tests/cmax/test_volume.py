@@ -212,3 +212,6 @@ def test_a_volume_beyond_any_memory_is_named():
         event_volume(ev.slice_index(0, 0), 2**62)
     with pytest.raises(MemoryError, match=r"num_bins=1000000000000000 on the 4x4 sensor_size .* not enough memory"):
         event_volume(ev, 10**15)
+    # (an empty window's zero volume: numpy's "Unable to allocate 56.8 PiB", naming no argument)
+    with pytest.raises(MemoryError, match=r"num_bins=1000000000000000 on the 4x4 sensor_size .* not enough memory"):
+        event_volume(ev.slice_index(0, 0), 10**15)
