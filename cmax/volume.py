@@ -177,14 +177,16 @@ def event_volume(events: Events, num_bins: int = 9, sensor_size: tuple[int, int]
             f"{threads} thread(s)' buffers)")
     if needed > np.iinfo(np.intp).max:
         raise EventsError(f"{what}: beyond any memory")
+    # (float() read the string "0" as 0 s and True as 1 s; an empty window's are checked too)
+    t0 = None if t0_s is None else _number(t0_s, "t0_s")
+    t1 = None if t1_s is None else _number(t1_s, "t1_s")
     if n == 0:
         try:  # (numpy's own MemoryError named neither argument)
             return np.zeros((channels, height, width), dtype=np.float32)
         except MemoryError as exc:
             raise MemoryError(f"{what}: not enough memory") from exc
-    # (float() read the string "0" as 0 s and True as 1 s)
-    t0 = float(events.t[0]) if t0_s is None else _number(t0_s, "t0_s")
-    t1 = float(events.t[-1]) if t1_s is None else _number(t1_s, "t1_s")
+    t0 = float(events.t[0]) if t0 is None else t0
+    t1 = float(events.t[-1]) if t1 is None else t1
     if not (np.isfinite(t0) and np.isfinite(t1)):
         raise EventsError(f"window bounds must be finite, got [{t0}, {t1}]")
     if not t1 > t0:

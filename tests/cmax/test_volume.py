@@ -169,6 +169,8 @@ def test_bad_input():
             event_volume(ev, 3, (H, W), t0_s=bad)
         with pytest.raises(TypeError, match="t1_s must be a real number"):
             event_volume(ev, 3, (H, W), t1_s=bad)
+        with pytest.raises(TypeError, match="t0_s must be a real number"):  # (an empty window's zeros took them)
+            event_volume(ev.slice_index(0, 0), 3, (H, W), t0_s=bad, t1_s=1.0)
 
 
 @pytest.mark.parametrize("integer", [False, True])
