@@ -60,18 +60,25 @@ def flicker_coherence(events: Events, frequency_hz: float) -> tuple[np.ndarray, 
     return c.reshape(shape), n.reshape(shape)
 
 
+def _thresholds(min_events, min_coherence, *min_periods) -> None:
+    """:func:`flicker_pixels`' thresholds: a TypeError unless real numbers, a ValueError out of range (without
+    ``min_periods``: the other two, :func:`remove_flicker`'s)."""
+    given = {"min_events": min_events, "min_coherence": min_coherence}
+    given.update(("min_periods", p) for p in min_periods)
+    # (real numbers, NaN refused: a NaN min_events or min_periods flagged no pixel, unsaid)
+    v = {name: _number(value, name) for name, value in given.items()}
+    if not (v["min_events"] >= 2 and 0 < v["min_coherence"] <= 1 and v.get("min_periods", 0.0) >= 0):
+        raise ValueError("min_events must be >= 2, min_coherence in (0, 1], min_periods >= 0, got "
+                         + ", ".join(f"{name}={value!r}" for name, value in given.items()))
+
+
 def flicker_pixels(events: Events, frequency_hz: float, min_events: int = 4,
                    min_coherence: float = 0.6, min_periods: float = 1.5) -> np.ndarray:
     """(H, W) bool mask of pixels firing periodically at ``frequency_hz``: at least ``min_events``
     events, at least two of each polarity, spread over at least ``min_periods`` flicker periods, with
     phasor coherence >= ``min_coherence`` (see the module docstring). The polarity and span tests keep
     an edge passing a pixel (a burst of one polarity, coherent at any low frequency) out."""
-    # (real numbers, NaN refused: a NaN min_events or min_periods flagged no pixel, unsaid)
-    values = [_number(v, name) for v, name in ((min_events, "min_events"), (min_coherence, "min_coherence"),
-                                               (min_periods, "min_periods"))]
-    if not (values[0] >= 2 and 0 < values[1] <= 1 and values[2] >= 0):
-        raise ValueError(f"min_events must be >= 2, min_coherence in (0, 1], min_periods >= 0, got {min_events!r}, "
-                         f"{min_coherence!r}, {min_periods!r}")
+    _thresholds(min_events, min_coherence, min_periods)
     c, n = flicker_coherence(events, frequency_hz)
     idx, npix, shape = _pixel_index(events)
     on = np.bincount(idx, events.p > 0, minlength=npix).reshape(shape)
@@ -133,6 +140,11 @@ def remove_flicker(events: Events, frequency_hz: float | None = None, min_events
     threshold = _number(min_detection_score, "min_detection_score")
     if np.isnan(threshold):  # (no score is below NaN: whatever was detected was removed)
         raise ValueError("min_detection_score must be a number, got nan")
+    # (checked before the returns of an empty window and of a score below min_detection_score too: bad settings
+    # were taken there, refused only at the first window whose flicker was looked at)
+    if frequency_hz is not None:
+        _frequency(frequency_hz)
+    _thresholds(min_events, min_coherence)
     if len(events) == 0:
         h, w = events.sensor_size or (0, 0)
         return events, np.zeros((h, w), bool), float("nan")

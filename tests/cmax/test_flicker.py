@@ -148,3 +148,27 @@ def test_numbers_that_are_no_numbers_are_named():
     with pytest.raises(TypeError, match="min_detection_score must be a real number"):
         remove_flicker(ev, min_detection_score="0.75")
     assert flicker_pixels(ev, 120, 4.0).sum() == flicker_pixels(ev, 120.0).sum() > 0  # (whole floats, ints: fine)
+
+
+def test_bad_settings_are_named_where_no_flicker_is_looked_at():
+    """remove_flicker (and the FlickerFiltered wrapper) returned an empty window, or one whose detected flicker
+    scored under min_detection_score, before its frequency_hz, min_events and min_coherence were looked at: bad
+    settings were taken there, refused only at the first window whose flicker was looked at."""
+    ev, _, _ = _with_lamp()
+    empty = ev.slice_index(0, 0)
+    for bad, error, match in (("120", TypeError, "frequency_hz must be a real number"),
+                              (np.nan, ValueError, "frequency_hz must be a positive number")):
+        with pytest.raises(error, match=match):
+            remove_flicker(empty, bad)
+    # an empty window at a given frequency; the lamp's window with its detection (score > 0.75) not trusted
+    for events, kwargs in ((empty, {"frequency_hz": 120.0}), (ev, {"min_detection_score": 1.1})):
+        for name, bad, error in (("min_events", "4", TypeError), ("min_events", 1, ValueError),
+                                 ("min_coherence", np.nan, ValueError), ("min_coherence", None, TypeError)):
+            match = f"{name} must be a real number" if error is TypeError else f"min_events must be >= 2.*{name}="
+            with pytest.raises(error, match=match):
+                remove_flicker(events, **kwargs, **{name: bad})
+    with pytest.raises(ValueError, match="min_events must be >= 2"):
+        FlickerFiltered(lambda *a: None, 120.0, min_events=1)(empty, 0.0, 0.1)
+    kept, mask, f = remove_flicker(empty, 120.0)  # (good settings: still nothing to remove)
+    assert len(kept) == 0 and not mask.any() and np.isnan(f)
+    assert np.isnan(remove_flicker(ev, min_detection_score=1.1)[2])  # (that window's detection: not trusted)
