@@ -119,10 +119,14 @@ class RawGrid:
         object.__setattr__(self, "_jinv", (d * inv, -b * inv, -c * inv, a * inv, ok))
         # two real numbers and two positive whole ones (int() truncated a canvas of 4.7 rows, took "4" and True;
         # a scalar or a pair of three was a bare unpacking error, NaN / inf int()'s)
-        offset = [_number(v, "offset") for v in self.offset] if np.ndim(self.offset) == 1 else []
+        try:
+            pair = np.ndim(self.offset) == 1
+        except ValueError:  # (a ragged offset such as ((1, 2), 3): numpy's "inhomogeneous shape", unnamed)
+            pair = False
+        offset = [_number(v, "offset") for v in self.offset] if pair else []
         size = mx.shape if self.canvas_size is None else _whole_size(self.canvas_size)
         if len(offset) != 2 or not np.all(np.isfinite(offset)) or size is None:
-            raise ValueError(f"offset must be 2 finite numbers and canvas_size (H, W) positive, got "
+            raise ValueError(f"offset must be 2 finite numbers and canvas_size (H, W) two positive whole numbers, got "
                              f"{self.offset} and {self.canvas_size}")
         ox, oy = offset
         object.__setattr__(self, "offset", (ox, oy))

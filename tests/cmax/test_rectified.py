@@ -100,8 +100,10 @@ def test_bad_grid_settings_are_named():
     for canvas in ((12.7, 16.2), ("12", "16"), (True, 16), (np.nan, 16), (np.inf, 16), 12, (12, 16, 2), (0, 16)):
         with pytest.raises(ValueError, match="canvas_size"):
             RectifiedSolver(None, None, mx, my, canvas_size=canvas)
-    for offset in ((1.0, 2.0, 3.0), (1.0,), 1.0, ("a", 0.0), (np.nan, 0.0), (True, 0.0)):
-        with pytest.raises((ValueError, TypeError), match="offset"):
+    with pytest.raises(ValueError, match="canvas_size .H, W. two positive whole numbers, got .* and .12.7, 16.2.$"):
+        RectifiedSolver(None, None, mx, my, canvas_size=(12.7, 16.2))  # (it said "positive" alone)
+    for offset in ((1.0, 2.0, 3.0), (1.0,), 1.0, ("a", 0.0), (np.nan, 0.0), (True, 0.0), ((1.0, 2.0), 3.0)):
+        with pytest.raises((ValueError, TypeError), match="offset"):  # (a ragged one: numpy's own error)
             RectifiedSolver(None, None, mx, my, offset=offset)
     with pytest.raises(ValueError, match=r"H, W >= 2, got \(1, 16\)"):
         RectifiedSolver(None, None, mx[:1], my[:1])
