@@ -248,6 +248,15 @@ def aggregate_depth_errors(per_frame: Iterable[dict]) -> dict:
 
 # -------------------------------------------------------------------------------------- egomotion
 
+#: How far a GT pose's rotation part (:mod:`eval.mvsec_gt`; the poses of :func:`relative_pose` and
+#: :func:`pose_at`) may be from orthonormal (max |R^T R - I|, |det - 1|). Looser than :func:`arre_rad`'s 1e-4,
+#: which its inputs meet after the evaluation's slerp projects them: a pose interpolated elementwise half-way
+#: between two samples theta apart is off by sin^2(theta / 2), about theta^2 / 4: 2.5e-3 for samples 0.1 rad
+#: apart (turning at 2 rad/s, 20 Hz), and is still a rotation to score against. A matrix scaled by 1 % (0.02
+#: off) or reflected is not.
+GT_ROTATION_TOL = 1e-2
+
+
 def _poses(name: str, T) -> np.ndarray:
     T = np.asarray(T, dtype=np.float64)
     if T.shape[-2:] != (4, 4):
@@ -256,6 +265,10 @@ def _poses(name: str, T) -> np.ndarray:
         raise MetricsError(f"{name}: holds NaN/inf")
     if not np.allclose(T[..., 3, :], [0.0, 0.0, 0.0, 1.0]):
         raise MetricsError(f"{name}: last row must be [0, 0, 0, 1]")
+    # a rotation part that is no rotation: relative_pose inverted a scaled one by its transpose (a wrong pose,
+    # without a word), pose_at's slerp projected it onto a rotation, and a reflected one was scipy's bare
+    # ValueError (the GT files' tolerance, GT_ROTATION_TOL)
+    _check_rotations(name, T[..., :3, :3], GT_ROTATION_TOL)
     return T
 
 

@@ -30,7 +30,7 @@ import numpy as np
 from cmax.atomic import atomic_path
 from cmax.mvsec import kind_hint
 
-from .metrics import MetricsError, _check_rotations
+from .metrics import GT_ROTATION_TOL, MetricsError, _check_rotations
 
 __all__ = [
     "GT_PREFIX",
@@ -62,14 +62,6 @@ def _as_ts(name: str, ts, n: int) -> np.ndarray:
         raise MvsecGTError(f"{name}: timestamps must be strictly increasing ({steps.size} step(s) repeat or go "
                            f"back; {name}[{i}] = {float(ts[i])!r}, {name}[{i + 1}] = {float(ts[i + 1])!r})")
     return ts
-
-
-#: How far a GT pose's rotation part may be from orthonormal (max |R^T R - I|, |det - 1|). Looser than
-#: :func:`eval.metrics.arre_rad`'s 1e-4, which its inputs meet after the evaluation's slerp projects them: a
-#: pose interpolated elementwise half-way between two samples theta apart is off by sin^2(theta / 2), about
-#: theta^2 / 4: 2.5e-3 for samples 0.1 rad apart (turning at 2 rad/s, 20 Hz), and is still a rotation to score
-#: against. A matrix scaled by 1 % (0.02 off) or reflected is not.
-GT_ROTATION_TOL = 1e-2
 
 
 def _rigid_problem(name: str, pose: np.ndarray) -> str | None:

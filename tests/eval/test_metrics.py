@@ -405,3 +405,23 @@ def test_relative_pose_and_interpolation():
 def test_protocol_is_frozen_dataclass():
     with pytest.raises(dataclasses.FrozenInstanceError):
         STD.outlier_px = 5.0
+
+
+def test_poses_whose_rotation_part_is_no_rotation_are_refused():
+    """relative_pose inverts a pose by the transpose of its rotation part: a scaled one gave a wrong pose without a
+    word; pose_at's slerp projected it, and a reflected one was scipy's bare ValueError."""
+    scaled = np.eye(4)
+    scaled[:3, :3] *= 2.0
+    with pytest.raises(MetricsError, match=r"T_w_c0: 1 of 1 matrices are not rotations"):
+        relative_pose(scaled, np.eye(4))
+    with pytest.raises(MetricsError, match=r"T_w_c1\[1\] has max"):
+        relative_pose(np.eye(4), np.stack([np.eye(4), scaled]))
+    reflected = np.eye(4)
+    reflected[0, 0] = -1.0
+    for bad in (scaled, reflected):
+        with pytest.raises(MetricsError, match=r"poses: 2 of 2 matrices are not rotations"):
+            pose_at([0.0, 1.0], np.stack([bad, bad]), 0.5)
+    # a pose off by 2.5e-3 (an elementwise interpolation of GT poses 0.1 rad apart) is still one
+    near = np.eye(4)
+    near[:3, :3] = (np.eye(3) + expm(np.array([[0.0, -0.1, 0.0], [0.1, 0.0, 0.0], [0.0, 0.0, 0.0]]))) / 2
+    np.testing.assert_allclose(relative_pose(near, near)[:3, 3], 0.0)
