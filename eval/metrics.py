@@ -21,6 +21,7 @@ from collections.abc import Iterable, Sequence
 
 import numpy as np
 
+from cmax.events import _number
 from cmax.se3 import rotation_defects
 from eval.protocols import FlowProtocol
 
@@ -401,7 +402,9 @@ def pose_at(pose_ts, poses, t_s) -> np.ndarray:
     T = _poses("poses", poses)
     if T.ndim != 3 or ts.shape != (T.shape[0],) or ts.shape[0] < 1:
         raise MetricsError(f"pose_ts {ts.shape} and poses {T.shape} do not match")
-    t = float(t_s)
+    if not np.all(np.isfinite(ts)):  # (a NaN stamp passed the order check below: scipy's bare ValueError)
+        raise MetricsError(f"pose_ts: holds {int(np.sum(~np.isfinite(ts)))} NaN/inf timestamp(s)")
+    t = _number(t_s, "t_s")  # (a bool was time 1, a string or an array numpy's bare errors)
     if not ts[0] <= t <= ts[-1]:
         raise MetricsError(f"time {t!r} is outside the poses' range [{ts[0]!r}, {ts[-1]!r}]")
     if ts.shape[0] > 1 and np.any(np.diff(ts) <= 0):

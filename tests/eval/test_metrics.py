@@ -425,3 +425,16 @@ def test_poses_whose_rotation_part_is_no_rotation_are_refused():
     near = np.eye(4)
     near[:3, :3] = (np.eye(3) + expm(np.array([[0.0, -0.1, 0.0], [0.1, 0.0, 0.0], [0.0, 0.0, 0.0]]))) / 2
     np.testing.assert_allclose(relative_pose(near, near)[:3, 3], 0.0)
+
+
+def test_pose_at_refuses_nan_stamps_and_times_that_are_no_real_number():
+    """A NaN pose stamp passed the order check (scipy's bare ValueError, or a 'time outside [nan, ...]' error); a
+    bool time was 1 s, a string or an array numpy's bare errors."""
+    poses = np.stack([np.eye(4)] * 3)
+    for ts in ([0.0, np.nan, 2.0], [np.nan, 1.0, 2.0]):
+        with pytest.raises(MetricsError, match=r"pose_ts: holds 1 NaN/inf timestamp"):
+            pose_at(ts, poses, 1.5)
+    for t in (True, "0.5", np.array([0.5, 0.6]), 0.5 + 1j):
+        with pytest.raises(TypeError, match=r"t_s must be a real number"):
+            pose_at([0.0, 1.0, 2.0], poses, t)
+    np.testing.assert_array_equal(pose_at([0.0, 1.0, 2.0], poses, np.float32(0.5)), np.eye(4))
