@@ -25,6 +25,8 @@ from collections.abc import Callable
 
 import numpy as np
 
+from cmax.events import _number
+
 __all__ = ["FlowGTError", "propagate_flow_gt", "sample_nearest"]
 
 
@@ -75,10 +77,12 @@ def propagate_flow_gt(flow_dist_ts, get_flow: Callable[[int], np.ndarray], t0_s:
             (``t0 < gt_ts[0]``, ``t0 >= gt_ts[-1]``, or a chained window with ``t1 > gt_ts[-1]``).
     """
     ts = np.asarray(flow_dist_ts, dtype=np.float64)
-    t0 = float(t0_s)
-    t1 = float(t1_s)
+    t0 = _number(t0_s, "t0_s")
+    t1 = _number(t1_s, "t1_s")
     if ts.ndim != 1 or ts.shape[0] < 2:
         raise FlowGTError(f"need at least two GT timestamps, got shape {ts.shape}")
+    if not np.all(np.isfinite(ts)):  # (NaN passed the order check below: a window served by the wrong interval)
+        raise FlowGTError(f"flow_dist_ts: holds {int(np.sum(~np.isfinite(ts)))} NaN/inf timestamp(s)")
     if np.any(np.diff(ts) <= 0):
         raise FlowGTError("GT timestamps must be strictly increasing")
     if not (np.isfinite(t0) and np.isfinite(t1)) or not t1 > t0:

@@ -196,3 +196,15 @@ def test_with_gt_file_reader(tmp_path):
     with MvsecGT(path) as gt:
         flow, valid = propagate_flow_gt(gt.flow_dist_ts, gt.flow_dist, 100.0, 100.1)
     np.testing.assert_allclose(flow[:, valid], np.array([[2.0], [1.0]]) * np.ones((1, valid.sum())))
+
+
+def test_nan_stamps_and_bounds_that_are_no_real_number_are_refused():
+    """A NaN GT stamp passed the strictly-increasing check and the window was served by the wrong interval (a zero
+    flow, or the chained flow of the intervals around the NaN); a string bound was numpy's bare error."""
+    flow = np.ones((3, 2, 4, 5))
+    for ts in ([0.0, np.nan, 0.1, 0.15], [0.0, 0.05, 0.1, np.nan]):
+        with pytest.raises(FlowGTError, match=r"flow_dist_ts: holds 1 NaN/inf timestamp"):
+            propagate_flow_gt(ts, lambda i: flow[i], 0.01, 0.02)
+    for bounds in (("0.01", 0.02), (0.01, np.array([0.02, 0.03])), (0.01, True)):
+        with pytest.raises(TypeError, match=r"t[01]_s must be a real number"):
+            propagate_flow_gt([0.0, 0.05, 0.1, 0.15], lambda i: flow[i], *bounds)
