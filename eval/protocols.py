@@ -32,6 +32,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cmax.events import _number
+
 __all__ = [
     "EVALUATED_SECTIONS",
     "EvaluatedSection",
@@ -210,11 +212,19 @@ def section_time_range(section: EvaluatedSection | str, *, first_event_t_s: floa
         if first_event_t_s is None:
             raise ProtocolError(f"{section.sequence}: the section is given relative to the first event; "
                                 "pass first_event_t_s")
-        return float(first_event_t_s) + float(section.start), float(first_event_t_s) + float(section.stop)
+        t = _number(first_event_t_s, "first_event_t_s")
+        if not np.isfinite(t):  # (a (nan, nan) section, that no window is in)
+            raise ProtocolError(f"{section.sequence}: first_event_t_s must be finite, got {t}")
+        return t + float(section.start), t + float(section.stop)
     if section.kind == "gt_frames":
         if gt_ts is None:
             raise ProtocolError(f"{section.sequence}: the section is given in GT frames; pass gt_ts")
         ts = np.asarray(gt_ts, dtype=np.float64)
+        # (a NaN stamp gave a (nan, nan) section, decreasing ones an inverted one, a scalar a bare IndexError)
+        if ts.ndim != 1:
+            raise ProtocolError(f"{section.sequence}: gt_ts must be the (F,) GT timestamps, got shape {ts.shape}")
+        if not np.all(np.isfinite(ts)) or np.any(np.diff(ts) <= 0):
+            raise ProtocolError(f"{section.sequence}: gt_ts must be finite and strictly increasing")
         start = int(section.start)
         if not 0 <= start < ts.shape[0]:
             raise ProtocolError(f"{section.sequence}: section start frame {start} outside the "

@@ -438,3 +438,20 @@ def test_pose_at_refuses_nan_stamps_and_times_that_are_no_real_number():
         with pytest.raises(TypeError, match=r"t_s must be a real number"):
             pose_at([0.0, 1.0, 2.0], poses, t)
     np.testing.assert_array_equal(pose_at([0.0, 1.0, 2.0], poses, np.float32(0.5)), np.eye(4))
+
+
+def test_section_time_range_refuses_bad_gt_ts_and_first_event_time():
+    """NaN GT stamps or a NaN first event time gave a (nan, nan) section (no window is in it), decreasing stamps an
+    inverted one, a scalar gt_ts a bare IndexError and a string first_event_t_s numpy's bare ValueError."""
+    gt_ts = 50.0 + np.arange(2000) * 0.05
+    for bad in (np.full(2000, np.nan), gt_ts[::-1]):
+        with pytest.raises(ProtocolError, match=r"indoor_flying1: gt_ts must be finite and strictly increasing"):
+            section_time_range("indoor_flying1", gt_ts=bad)
+    for bad in (5.0, gt_ts[:, None]):
+        with pytest.raises(ProtocolError, match=r"gt_ts must be the \(F,\) GT timestamps, got shape"):
+            section_time_range("indoor_flying1", gt_ts=bad)
+    with pytest.raises(ProtocolError, match=r"outdoor_day1: first_event_t_s must be finite"):
+        section_time_range("outdoor_day1", first_event_t_s=float("nan"))
+    with pytest.raises(TypeError, match=r"first_event_t_s must be a real number"):
+        section_time_range("outdoor_day1", first_event_t_s="100")
+    assert section_time_range("outdoor_day1", first_event_t_s=np.float64(100.0)) == (322.4, 340.4)
