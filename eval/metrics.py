@@ -21,7 +21,7 @@ from collections.abc import Iterable, Sequence
 
 import numpy as np
 
-from cmax.events import _number
+from cmax.events import _number, _whole_size
 from cmax.se3 import rotation_defects
 from eval.protocols import FlowProtocol
 
@@ -70,9 +70,10 @@ def endpoint_error(pred_px, gt_px) -> np.ndarray:
 def event_count_image(x, y, sensor_size: tuple[int, int]) -> np.ndarray:
     """(H, W) int64 number of events per pixel; coordinates are rounded to the nearest pixel and events
     outside the sensor are ignored."""
-    h, w = int(sensor_size[0]), int(sensor_size[1])
-    if h < 1 or w < 1:
-        raise MetricsError(f"sensor_size must be positive, got {tuple(sensor_size)}")
+    size = _whole_size(sensor_size)  # (int() truncated (2.7, 3.2) and (2, 3, 4), and read ("26", "34"), True as 1)
+    if size is None:
+        raise MetricsError(f"sensor_size must be positive whole numbers (height, width), got {sensor_size!r}")
+    h, w = size
     xf, yf = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
     if xf.ndim != 1 or xf.shape != yf.shape:
         raise MetricsError(f"x and y must be 1-D arrays of one length, got {xf.shape} and {yf.shape}")

@@ -455,3 +455,12 @@ def test_section_time_range_refuses_bad_gt_ts_and_first_event_time():
     with pytest.raises(TypeError, match=r"first_event_t_s must be a real number"):
         section_time_range("outdoor_day1", first_event_t_s="100")
     assert section_time_range("outdoor_day1", first_event_t_s=np.float64(100.0)) == (322.4, 340.4)
+
+
+def test_event_count_image_sensor_size_must_be_two_whole_numbers():
+    """int() truncated (2.7, 3.2) to 2 x 3 and (2, 3, 4) to its first two, read ("26", "34") and True as 1; a NaN
+    or a scalar size was a bare ValueError / TypeError."""
+    for bad in ((2.7, 3.2), (2, 3, 4), ("26", "34"), (True, 3), (float("nan"), 3), 5, None):
+        with pytest.raises(MetricsError, match=r"sensor_size must be positive whole numbers \(height, width\)"):
+            event_count_image([0.0], [0.0], bad)
+    assert event_count_image([0.0], [1.0], (np.int64(2), 3.0)).tolist() == [[0, 0, 0], [1, 0, 0]]
