@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from cmax.atomic import atomic_path
-from cmax.events import Events
+from cmax.events import Events, _number
 
 __all__ = [
     "CalibrationError",
@@ -456,10 +456,16 @@ def covering_canvas(*maps, margin_px: int = 1) -> tuple[tuple[int, int], tuple[i
     x 346 image). :class:`CalibrationError` above :data:`MAX_CANVAS_AREA_RATIO` times the image's area."""
     if not maps:
         raise CalibrationError("covering_canvas needs at least one (map_x, map_y) pair")
-    h, w = np.shape(maps[0][0])
+    margin_px = _number(margin_px, "margin_px", integer=True)
+    if margin_px < 0:  # (a negative one gave a negative offset and canvas size)
+        raise CalibrationError(f"margin_px must be >= 0, got {margin_px}")
+    pairs = [(np.asarray(mx, np.float64), np.asarray(my, np.float64)) for mx, my in maps]
+    for mx, my in pairs:  # (a pair of two shapes was numpy's bare broadcast error, 1-D maps a bare unpacking one)
+        if mx.ndim != 2 or mx.shape != my.shape:
+            raise CalibrationError(f"rectification maps must both be (H, W), got {mx.shape} and {my.shape}")
+    h, w = pairs[0][0].shape
     lo_x, lo_y, hi_x, hi_y = 0.0, 0.0, w - 1.0, h - 1.0
-    for mx, my in maps:
-        mx, my = np.asarray(mx, np.float64), np.asarray(my, np.float64)
+    for mx, my in pairs:
         ok = np.isfinite(mx) & np.isfinite(my)
         if ok.any():
             lo_x, hi_x = min(lo_x, float(mx[ok].min())), max(hi_x, float(mx[ok].max()))

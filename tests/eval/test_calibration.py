@@ -18,6 +18,7 @@ from eval.calibration import (
     CameraCalibration,
     StereoCalibration,
     calibration_maps,
+    covering_canvas,
     distort_equidistant,
     extrinsics_mismatch,
     find_camchain,
@@ -400,3 +401,19 @@ def test_read_camera_needs_only_its_own_camera(tmp_path):
         read_camera(mono, "cam1")
     with pytest.raises(CalibrationError, match="missing key cam1"):
         read_camchain(mono)
+
+
+def test_covering_canvas_refuses_a_bad_margin_and_mismatched_maps():
+    """A negative margin gave a negative offset and canvas size ((-5, -5), (-7, -7)), a float one float offsets; a
+    pair of maps of two shapes was numpy's bare broadcast error."""
+    zero = (np.zeros((3, 3)), np.zeros((3, 3)))
+    with pytest.raises(CalibrationError, match=r"margin_px must be >= 0, got -5"):
+        covering_canvas(zero, margin_px=-5)
+    for bad in (1.5, "1"):
+        with pytest.raises(TypeError, match=r"margin_px must be an integer"):
+            covering_canvas(zero, margin_px=bad)
+    for pair in ((np.zeros((3, 3)), np.zeros((4, 4))), (np.zeros(3), np.zeros(3))):
+        with pytest.raises(CalibrationError, match=r"rectification maps must both be \(H, W\)"):
+            covering_canvas(pair)
+    assert covering_canvas(zero, margin_px=np.int64(2)) == ((2, 2), (7, 7))
+    assert covering_canvas(zero) == ((1, 1), (5, 5))
