@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from cmax.atomic import atomic_path
-from cmax.events import Events, _number
+from cmax.events import Events, _number, _whole_size
 
 __all__ = [
     "CalibrationError",
@@ -437,8 +437,16 @@ def rectify_events(events: Events, map_x, map_y, *, drop_outside: bool = True, o
                                "(these look rectified already)")
     if len(events) and (xi.min() < 0 or yi.min() < 0 or xi.max() >= w or yi.max() >= h):
         raise CalibrationError(f"event coordinates outside the maps' {h}x{w} grid")
-    ox, oy = (float(v) for v in offset)
-    ch, cw = (h, w) if canvas_size is None else (int(canvas_size[0]), int(canvas_size[1]))
+    try:  # (a NaN offset dropped every event without a word, a 3-tuple or a scalar was a bare unpacking error)
+        ox, oy = (_number(v, "offset") for v in offset)
+    except (TypeError, ValueError):
+        raise TypeError(f"offset must be (ox, oy), two real numbers, got {offset!r}") from None
+    if not (np.isfinite(ox) and np.isfinite(oy)):
+        raise CalibrationError(f"offset must be finite, got {offset!r}")
+    canvas = (h, w) if canvas_size is None else _whole_size(canvas_size)
+    if canvas is None:  # (int() truncated (2.7, 3.9) and (2, 3, 4), and read True as 1)
+        raise CalibrationError(f"canvas_size must be (Hc, Wc), two positive whole numbers, got {canvas_size!r}")
+    ch, cw = canvas
     xr = map_x[yi, xi] + ox
     yr = map_y[yi, xi] + oy
     keep = np.isfinite(xr) & np.isfinite(yr)

@@ -417,3 +417,21 @@ def test_covering_canvas_refuses_a_bad_margin_and_mismatched_maps():
             covering_canvas(pair)
     assert covering_canvas(zero, margin_px=np.int64(2)) == ((2, 2), (7, 7))
     assert covering_canvas(zero) == ((1, 1), (5, 5))
+
+
+def test_rectify_events_refuses_a_bad_offset_or_canvas_size():
+    """int() truncated a canvas_size of (2.7, 3.9) to 2 x 3 and (2, 3, 4) to its first two, and read True as 1; a
+    NaN offset dropped every event without a word, and a 3-tuple or scalar one was a bare unpacking error."""
+    ev = from_arrays(np.array([1.0, 2.0]), np.array([1.0, 2.0]), np.array([0.0, 1.0]), np.array([1, -1]),
+                     sensor_size=(4, 5))
+    maps = np.zeros((4, 5)), np.zeros((4, 5))
+    for bad in ((2.7, 3.9), (2, 3, 4), (True, True), "ab", (0, 0)):
+        with pytest.raises(CalibrationError, match=r"canvas_size must be \(Hc, Wc\), two positive whole numbers"):
+            rectify_events(ev, *maps, canvas_size=bad)
+    with pytest.raises(CalibrationError, match=r"offset must be finite"):
+        rectify_events(ev, *maps, offset=(float("nan"), 0.0))
+    for bad in ((1, 2, 3), 1.0, ("a", "b")):
+        with pytest.raises(TypeError, match=r"offset must be \(ox, oy\), two real numbers"):
+            rectify_events(ev, *maps, offset=bad)
+    out = rectify_events(ev, *maps, offset=np.array([1.0, 2.0]), canvas_size=(np.int64(6), 7.0))
+    assert out.sensor_size == (6, 7) and out.x.tolist() == [1.0, 1.0] and out.y.tolist() == [2.0, 2.0]
