@@ -28,6 +28,7 @@ import h5py
 import numpy as np
 
 from cmax.atomic import atomic_path
+from cmax.events import _number
 from cmax.mvsec import kind_hint
 
 from .metrics import GT_ROTATION_TOL, MetricsError, _check_rotations
@@ -225,7 +226,7 @@ class MvsecGT:
     def _frame(self, key: str, i: int):
         ds = self._dataset(key)
         n = ds.shape[0]
-        i = int(i)
+        i = _number(i, "i", integer=True)  # (int() read frame 0.9 as 0, and a string as numpy's bare error)
         if not 0 <= i < n:
             raise MvsecGTError(f"{self.path}: index {i} out of range for {GT_PREFIX}/{key} ({n} frames)")
         return ds[i]
@@ -360,7 +361,7 @@ class FlowDistSequence:
         return int(self._x.shape[0])
 
     def flow_dist(self, i: int) -> np.ndarray:
-        i = int(i)
+        i = _number(i, "i", integer=True)
         if not 0 <= i < self.n_flow:
             raise MvsecGTError(f"{self.source}: index {i} out of range ({self.n_flow} flow frames)")
         return np.stack([self._x[i], self._y[i]]).astype(np.float64)

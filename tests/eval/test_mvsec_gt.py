@@ -238,3 +238,19 @@ def test_evflownet_npz(tmp_path):
         load_evflownet_flow_npz(tmp_path / "short.npz")
     with pytest.raises(MvsecGTError, match="not found"):
         load_evflownet_flow_npz(tmp_path / "none.npz")
+
+
+def test_frame_index_must_be_an_integer(tmp_path):
+    """int() read frame 0.9 as frame 0 (another frame than asked for, without a word), True as 1 and a string or an
+    array as numpy's bare errors."""
+    rng = np.random.default_rng(3)
+    data = sample(rng)
+    write_mvsec_gt(tmp_path / "g.hdf5", **data)
+    seq = FlowDistSequence(data["flow_dist_ts"], data["flow_dist"][:, 0], data["flow_dist"][:, 1])
+    with MvsecGT(tmp_path / "g.hdf5") as gt:
+        for read in (gt.flow_dist, gt.depth, seq.flow_dist):
+            for bad in (0.9, True, "1", np.array([0, 1])):
+                with pytest.raises(TypeError, match=r"i must be an integer"):
+                    read(bad)
+        np.testing.assert_array_equal(gt.flow_dist(np.int64(1)), data["flow_dist"][1])
+        np.testing.assert_array_equal(seq.flow_dist(np.int32(1)), data["flow_dist"][1])
