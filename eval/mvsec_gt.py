@@ -342,10 +342,16 @@ class FlowDistSequence:
         if x.ndim != 3 or x.shape != y.shape:
             raise MvsecGTError(f"{source}: x_flow_dist {x.shape} and y_flow_dist {y.shape} must "
                                f"both be (F, H, W)")
+        for name, flow in (("x_flow_dist", x), ("y_flow_dist", y)):  # (strings failed at the first flow_dist(i),
+            if flow.dtype.kind not in "fiu":  # numpy's bare ValueError; complex ones lost their imaginary part)
+                raise MvsecGTError(f"{source}: {name} must hold real numbers, got {flow.dtype}")
         if ts.ndim != 1 or ts.shape[0] != x.shape[0]:
             raise MvsecGTError(f"{source}: timestamps has shape {ts.shape}, expected ({x.shape[0]},)")
-        if ts.shape[0] > 1 and np.any(np.diff(ts) <= 0):
-            raise MvsecGTError(f"{source}: timestamps must be strictly increasing")
+        # (a NaN passed the order check alone: propagate_flow_gt served a window by the wrong interval)
+        steps = int(np.count_nonzero(np.diff(ts) <= 0))
+        if steps or not np.all(np.isfinite(ts)):
+            raise MvsecGTError(f"{source}: timestamps must be finite and strictly increasing "
+                               f"({int(np.sum(~np.isfinite(ts)))} not finite, {steps} steps not increasing)")
         ts.setflags(write=False)
         self.flow_dist_ts = ts
         self._x = x

@@ -254,3 +254,18 @@ def test_frame_index_must_be_an_integer(tmp_path):
                     read(bad)
         np.testing.assert_array_equal(gt.flow_dist(np.int64(1)), data["flow_dist"][1])
         np.testing.assert_array_equal(seq.flow_dist(np.int32(1)), data["flow_dist"][1])
+
+
+def test_flow_dist_sequence_refuses_nan_stamps_and_flows_that_are_no_numbers():
+    """NaN stamps passed the strictly-increasing check (propagate_flow_gt then served a window by the wrong interval);
+    string flows failed at the first flow_dist(i) as numpy's bare ValueError, complex ones lost their imaginary
+    part with only a ComplexWarning."""
+    ones = np.ones((2, 3, 3))
+    with pytest.raises(MvsecGTError, match=r"<arrays>: timestamps must be finite and strictly increasing \(1 not "
+                                           r"finite, 0 steps not increasing\)"):
+        FlowDistSequence([0.0, np.nan], ones, ones)
+    for bad in (np.full((2, 3, 3), "a"), ones + 1j, ones.astype(object), ones > 0):
+        with pytest.raises(MvsecGTError, match=r"<arrays>: x_flow_dist must hold real numbers"):
+            FlowDistSequence([0.0, 1.0], bad, ones)
+    seq = FlowDistSequence([0.0, 1.0], ones.astype(np.float32), ones.astype(np.int16))
+    np.testing.assert_array_equal(seq.flow_dist(0), np.ones((2, 3, 3)))
