@@ -113,9 +113,9 @@ class CameraCalibration:
                                    f"{self.distortion_model!r}")
         coeffs = _matrix("distortion_coeffs", self.distortion_coeffs, (4,))
         object.__setattr__(self, "distortion_coeffs", coeffs)
-        res = tuple(int(v) for v in self.resolution)
-        if len(res) != 2 or res[0] < 1 or res[1] < 1:
-            raise CalibrationError(f"resolution: expected (W, H) positive, got {self.resolution}")
+        res = _whole_size(self.resolution)  # (int() truncated (346.5, 260.2), read "35" as 3 x 5 and True as 1)
+        if res is None:
+            raise CalibrationError(f"resolution: expected (W, H) positive whole numbers, got {self.resolution!r}")
         object.__setattr__(self, "resolution", res)
         if self.rectification_matrix is not None:
             object.__setattr__(self, "rectification_matrix",

@@ -435,3 +435,16 @@ def test_rectify_events_refuses_a_bad_offset_or_canvas_size():
             rectify_events(ev, *maps, offset=bad)
     out = rectify_events(ev, *maps, offset=np.array([1.0, 2.0]), canvas_size=(np.int64(6), 7.0))
     assert out.sensor_size == (6, 7) and out.x.tolist() == [1.0, 1.0] and out.y.tolist() == [2.0, 2.0]
+
+
+def test_resolution_must_be_two_positive_whole_numbers(tmp_path):
+    """int() truncated a resolution of (6.7, 4.2) to 6 x 4, read the string "64" as (6, 4) and True as 1; a NaN one
+    was a bare ValueError."""
+    for bad in ((6.7, 4.2), "64", (True, True), (float("nan"), 4), (6, 4, 1), (0, 4)):
+        with pytest.raises(CalibrationError, match=r"resolution: expected \(W, H\) positive whole numbers"):
+            simple_cam(resolution=bad)
+    assert simple_cam(resolution=(np.int64(6), 4.0)).resolution == (6, 4)
+    path = tmp_path / "c.yaml"
+    path.write_text("cam0:\n  intrinsics: [1, 1, 1, 1]\n  distortion_coeffs: [0, 0, 0, 0]\n  resolution: [3.5, 3.9]\n")
+    with pytest.raises(CalibrationError, match=r"c\.yaml: cam0: resolution: expected \(W, H\) positive whole"):
+        read_camera(path)
