@@ -253,11 +253,17 @@ def undistort_equidistant(xd, yd, k, *, iterations: int = 50,
         (theta outside [0, pi/2) or a non-increasing distortion curve).
     """
     k = _coeffs(k)
+    iterations = _number(iterations, "iterations", integer=True)  # (int() truncated 2.7; a string: numpy's error)
+    if iterations < 1:  # (none returned the distorted coordinates as undistorted ones, without a word)
+        raise CalibrationError(f"iterations must be >= 1, got {iterations}")
+    tol = _number(tol, "tol")
+    if not tol >= 0:
+        raise CalibrationError(f"tol must be >= 0, got {tol}")
     xd = np.asarray(xd, dtype=np.float64)
     yd = np.asarray(yd, dtype=np.float64)
     theta_d = np.hypot(xd, yd)
     theta = theta_d.copy()
-    for _ in range(int(iterations)):
+    for _ in range(iterations):
         t2 = theta * theta
         g = theta * (1.0 + t2 * (k[0] + t2 * (k[1] + t2 * (k[2] + t2 * k[3])))) - theta_d
         dg = 1.0 + t2 * (3 * k[0] + t2 * (5 * k[1] + t2 * (7 * k[2] + t2 * 9 * k[3])))

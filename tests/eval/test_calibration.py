@@ -448,3 +448,21 @@ def test_resolution_must_be_two_positive_whole_numbers(tmp_path):
     path.write_text("cam0:\n  intrinsics: [1, 1, 1, 1]\n  distortion_coeffs: [0, 0, 0, 0]\n  resolution: [3.5, 3.9]\n")
     with pytest.raises(CalibrationError, match=r"c\.yaml: cam0: resolution: expected \(W, H\) positive whole"):
         read_camera(path)
+
+
+def test_undistort_refuses_a_bad_iteration_count_or_tolerance():
+    """iterations=0 or -1 ran no Newton step and returned the distorted coordinates as undistorted ones without a
+    word; int() truncated 2.7 to 2; a string tol was numpy's bare ufunc error."""
+    for bad in (0, -1):
+        with pytest.raises(CalibrationError, match=r"iterations must be >= 1"):
+            undistort_equidistant([0.1], [0.1], K_MVSEC, iterations=bad)
+    for bad in (2.7, "5", True):
+        with pytest.raises(TypeError, match=r"iterations must be an integer"):
+            undistort_equidistant([0.1], [0.1], K_MVSEC, iterations=bad)
+    for bad in (-1.0, float("nan")):
+        with pytest.raises(CalibrationError, match=r"tol must be >= 0"):
+            undistort_equidistant([0.1], [0.1], K_MVSEC, tol=bad)
+    with pytest.raises(TypeError, match=r"tol must be a real number"):
+        undistort_equidistant([0.1], [0.1], K_MVSEC, tol="1e-14")
+    xn, yn = undistort_equidistant(*distort_equidistant([0.3], [-0.2], K_MVSEC), K_MVSEC, iterations=np.int64(50))
+    np.testing.assert_allclose([xn[0], yn[0]], [0.3, -0.2], atol=1e-12)
