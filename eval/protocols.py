@@ -92,8 +92,17 @@ class FlowProtocol:
                               ("hood_frame", _HOOD_FRAME)):
             if getattr(self, attr) not in options:
                 raise ProtocolError(f"{attr}={getattr(self, attr)!r} is not one of {options}")
+        # (a string or a bool setting was a bare TypeError of a comparison, or read as a number: crop ("2", "45", ...),
+        # outlier_px True as 1 px, use_gt_valid_mask "no" as true)
+        for attr in ("outlier_px", "outlier_rel", "outlier_eps"):
+            _number(getattr(self, attr), attr)
+        if not isinstance(self.use_gt_valid_mask, (bool, np.bool_)):
+            raise ProtocolError(f"use_gt_valid_mask must be True or False, got {self.use_gt_valid_mask!r}")
+        object.__setattr__(self, "use_gt_valid_mask", bool(self.use_gt_valid_mask))  # (numpy's bool: no JSON)
         if self.crop is not None:
-            if any(isinstance(v, bool) or not float(v).is_integer() for v in self.crop):
+            if isinstance(self.crop, (str, bytes)) or np.ndim(self.crop) != 1:
+                raise ProtocolError(f"crop must be (y0, x0, height, width), got {self.crop!r}")
+            if any(isinstance(v, bool) or not _number(v, "crop").is_integer() for v in self.crop):
                 raise ProtocolError(f"crop must hold whole pixels, got {self.crop}")
             crop = tuple(int(v) for v in self.crop)
             if len(crop) != 4 or crop[0] < 0 or crop[1] < 0 or crop[2] < 1 or crop[3] < 1:
@@ -101,7 +110,8 @@ class FlowProtocol:
                                     f"offsets, got {self.crop}")
             object.__setattr__(self, "crop", crop)
         if self.hood_row is not None:
-            if isinstance(self.hood_row, bool) or not float(self.hood_row).is_integer() or self.hood_row < 0:
+            if isinstance(self.hood_row, bool) or not _number(self.hood_row, "hood_row").is_integer() \
+                    or self.hood_row < 0:
                 raise ProtocolError(f"hood_row must be a whole row >= 0, got {self.hood_row}")
             object.__setattr__(self, "hood_row", int(self.hood_row))
         if self.hood_frame == "crop" and self.hood_row is not None and self.crop is None:

@@ -464,3 +464,24 @@ def test_event_count_image_sensor_size_must_be_two_whole_numbers():
         with pytest.raises(MetricsError, match=r"sensor_size must be positive whole numbers \(height, width\)"):
             event_count_image([0.0], [0.0], bad)
     assert event_count_image([0.0], [1.0], (np.int64(2), 3.0)).tolist() == [[0, 0, 0], [1, 0, 0]]
+
+
+def test_protocol_settings_that_are_no_numbers_or_bools_are_refused():
+    """A string crop was read as numbers, a string hood_row or outlier_px was a bare TypeError of a comparison,
+    outlier_px=True was 1 px and use_gt_valid_mask="no" was taken as true."""
+    for kw, message in ((dict(crop=("2", "45", "256", "256")), r"crop must be a real number"),
+                        (dict(hood_row="190"), r"hood_row must be a real number"),
+                        (dict(outlier_px="3"), r"outlier_px must be a real number"),
+                        (dict(outlier_px=True), r"outlier_px must be a real number"),
+                        (dict(outlier_rel=None), r"outlier_rel must be a real number")):
+        with pytest.raises(TypeError, match=message):
+            FlowProtocol("x", **kw)
+    for kw, message in ((dict(use_gt_valid_mask="no"), r"use_gt_valid_mask must be True or False, got 'no'"),
+                        (dict(crop=5), r"crop must be \(y0, x0, height, width\), got 5")):
+        with pytest.raises(ProtocolError, match=message):
+            FlowProtocol("x", **kw)
+    with pytest.raises(ProtocolError, match=r"bad protocol override: outlier_px must be a real number"):
+        get_protocol("standard", outlier_px="3")
+    p = FlowProtocol("x", crop=np.array([2, 45, 256, 256]), use_gt_valid_mask=np.bool_(True), outlier_px=np.float32(3))
+    assert p.crop == (2, 45, 256, 256) and p.use_gt_valid_mask is True
+    assert FlowProtocol.from_dict(p.to_dict()) == p
