@@ -370,7 +370,7 @@ def direction_errors_deg(t_pred, t_gt) -> np.ndarray:
     whose mean is :func:`arpe_deg` (same arguments and checks)."""
     a = np.asarray(t_pred, dtype=np.float64)
     b = np.asarray(t_gt, dtype=np.float64)
-    if a.shape != b.shape or a.shape[-1] != 3 or a.ndim not in (1, 2):
+    if a.ndim not in (1, 2) or a.shape != b.shape or a.shape[-1] != 3:  # (ndim first: a scalar's shape[-1])
         raise MetricsError(f"translations must be matching (3,) or (N, 3), got {a.shape} and {b.shape}")
     _finite_nonempty(a, b, "translations")
     # each vector scaled by its largest entry first: the directions of 1e200 or 1e-200 long vectors are

@@ -485,3 +485,10 @@ def test_protocol_settings_that_are_no_numbers_or_bools_are_refused():
     p = FlowProtocol("x", crop=np.array([2, 45, 256, 256]), use_gt_valid_mask=np.bool_(True), outlier_px=np.float32(3))
     assert p.crop == (2, 45, 256, 256) and p.use_gt_valid_mask is True
     assert FlowProtocol.from_dict(p.to_dict()) == p
+
+
+def test_arpe_refuses_scalars_by_shape():
+    """A scalar translation reached ``shape[-1]`` of a 0-d array: a bare IndexError."""
+    for a, b in ((1.0, 1.0), (1.0, [1.0, 0.0, 0.0]), ([1.0, 0.0, 0.0], np.float64(2.0))):
+        with pytest.raises(MetricsError, match=r"translations must be matching \(3,\) or \(N, 3\)"):
+            arpe_deg(a, b)
