@@ -278,6 +278,10 @@ def relative_pose(T_w_c0, T_w_c1) -> np.ndarray:
     """``inv(T_w_c0) @ T_w_c1`` (..., 4, 4): camera pose at t1 in the camera frame at t0."""
     a = _poses("T_w_c0", T_w_c0)
     b = _poses("T_w_c1", T_w_c1)
+    try:  # (numpy's bare 'operands could not be broadcast together with remapped shapes' of the matmul)
+        np.broadcast_shapes(a.shape[:-2], b.shape[:-2])
+    except ValueError:
+        raise MetricsError(f"T_w_c0 {a.shape} and T_w_c1 {b.shape} hold different numbers of poses") from None
     r = a[..., :3, :3]
     t = a[..., :3, 3]
     inv_a = np.zeros_like(a)

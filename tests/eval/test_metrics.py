@@ -492,3 +492,10 @@ def test_arpe_refuses_scalars_by_shape():
     for a, b in ((1.0, 1.0), (1.0, [1.0, 0.0, 0.0]), ([1.0, 0.0, 0.0], np.float64(2.0))):
         with pytest.raises(MetricsError, match=r"translations must be matching \(3,\) or \(N, 3\)"):
             arpe_deg(a, b)
+
+
+def test_relative_pose_refuses_pose_stacks_of_two_lengths():
+    """Three poses against two were numpy's bare broadcast error of the matrix product."""
+    with pytest.raises(MetricsError, match=r"T_w_c0 \(3, 4, 4\) and T_w_c1 \(2, 4, 4\) hold different numbers"):
+        relative_pose(np.stack([np.eye(4)] * 3), np.stack([np.eye(4)] * 2))
+    assert relative_pose(np.stack([np.eye(4)] * 3), np.eye(4)).shape == (3, 4, 4)  # (one against many: broadcast)
