@@ -42,6 +42,11 @@ def sample_nearest(field: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarra
     Returns:
         Sampled values, same shape as x, dtype of ``field``.
     """
+    field, x, y = np.asarray(field), np.asarray(x), np.asarray(y)
+    if field.ndim != 2:  # (a bare unpacking ValueError; a list an AttributeError)
+        raise FlowGTError(f"field: expected shape (H, W), got {field.shape}")
+    if x.shape != y.shape:  # (numpy's bare broadcast error, or an IndexError of the boolean mask)
+        raise FlowGTError(f"x {x.shape} and y {y.shape} must have the same shape")
     h, w = field.shape
     xi = np.rint(x)
     yi = np.rint(y)

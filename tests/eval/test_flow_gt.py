@@ -208,3 +208,15 @@ def test_nan_stamps_and_bounds_that_are_no_real_number_are_refused():
     for bounds in (("0.01", 0.02), (0.01, np.array([0.02, 0.03])), (0.01, True)):
         with pytest.raises(TypeError, match=r"t[01]_s must be a real number"):
             propagate_flow_gt([0.0, 0.05, 0.1, 0.15], lambda i: flow[i], *bounds)
+
+
+def test_sample_nearest_refuses_mismatched_positions_and_a_field_that_is_no_image():
+    """x and y of two shapes were numpy's bare broadcast error (or, broadcastable, an IndexError of the boolean
+    mask); a 1-D field a bare unpacking error, a list field an AttributeError."""
+    field = np.arange(9.0).reshape(3, 3)
+    for x, y in ((np.zeros(4), np.zeros(5)), (np.zeros((3, 1)), np.zeros((1, 3)))):
+        with pytest.raises(FlowGTError, match=r"x \(.*\) and y \(.*\) must have the same shape"):
+            sample_nearest(field, x, y)
+    with pytest.raises(FlowGTError, match=r"field: expected shape \(H, W\), got \(3,\)"):
+        sample_nearest(np.ones(3), np.zeros(2), np.zeros(2))
+    assert sample_nearest(field.tolist(), [0.0, 2.0], [1.0, 0.0]).tolist() == [3.0, 2.0]
