@@ -182,6 +182,13 @@ def aggregate_flow_errors(per_window: Iterable[dict]) -> dict:
     ``n_empty`` (skipped), ``n_pixels`` (total)."""
     rows = list(per_window)
     used = [r for r in rows if int(r["n_pixels"]) > 0]
+    # a NaN figure of a window with pixels made the sequence figure NaN without a word (an inf one, of a huge but
+    # finite prediction, is kept)
+    for key in ("aee", "outlier_pct"):
+        bad = [i for i, r in enumerate(rows) if int(r["n_pixels"]) > 0 and np.isnan(r[key])]
+        if bad:
+            raise MetricsError(f"per_window[{bad[0]}]: {key} is {rows[bad[0]][key]} over "
+                               f"{int(rows[bad[0]]['n_pixels'])} pixels ({len(bad)} such window(s))")
     if not used:
         return {"aee": float("nan"), "outlier_pct": float("nan"), "n_windows": 0, "n_empty": len(rows),
                 "n_pixels": 0}
@@ -243,6 +250,10 @@ def aggregate_depth_errors(per_frame: Iterable[dict]) -> dict:
             out.setdefault(c, [])
     for c in out:
         used = [f[c]["error_m"] for f in frames if c in f and f[c]["n_pixels"] > 0]
+        bad = [i for i, f in enumerate(frames) if c in f and f[c]["n_pixels"] > 0 and np.isnan(f[c]["error_m"])]
+        if bad:  # (a NaN one made the sequence figure NaN without a word)
+            raise MetricsError(f"per_frame[{bad[0]}][{c!r}]: error_m is {frames[bad[0]][c]['error_m']} over "
+                               f"{frames[bad[0]][c]['n_pixels']} pixels ({len(bad)} such frame(s))")
         out[c] = {"error_m": float(np.mean(used)) if used else float("nan"), "n_frames": len(used),
                   "n_empty": len(frames) - len(used)}
     return out

@@ -499,3 +499,19 @@ def test_relative_pose_refuses_pose_stacks_of_two_lengths():
     with pytest.raises(MetricsError, match=r"T_w_c0 \(3, 4, 4\) and T_w_c1 \(2, 4, 4\) hold different numbers"):
         relative_pose(np.stack([np.eye(4)] * 3), np.stack([np.eye(4)] * 2))
     assert relative_pose(np.stack([np.eye(4)] * 3), np.eye(4)).shape == (3, 4, 4)  # (one against many: broadcast)
+
+
+def test_aggregation_refuses_a_non_finite_figure_of_a_window_with_pixels():
+    """A NaN figure of a window or frame that has pixels made the sequence figure NaN without a word (an inf one, of
+    a huge but finite prediction, is kept); the figures of empty ones are NaN by design and skipped."""
+    ok = {"aee": 1.0, "outlier_pct": 0.0, "n_pixels": 4}
+    empty = {"aee": float("nan"), "outlier_pct": float("nan"), "n_pixels": 0}
+    for bad in ({"aee": float("nan"), "outlier_pct": 0.0, "n_pixels": 5},
+                {"aee": 1.0, "outlier_pct": float("nan"), "n_pixels": 5}):
+        with pytest.raises(MetricsError, match=r"per_window\[2\]: (aee|outlier_pct) is nan over 5 pixels"):
+            aggregate_flow_errors([ok, empty, bad])
+    assert aggregate_flow_errors([ok, empty])["aee"] == 1.0
+    assert aggregate_flow_errors([ok, {"aee": float("inf"), "outlier_pct": 100.0, "n_pixels": 5}])["aee"] == np.inf
+    frames = [{10.0: {"error_m": 1.0, "n_pixels": 5}}, {10.0: {"error_m": float("nan"), "n_pixels": 2}}]
+    with pytest.raises(MetricsError, match=r"per_frame\[1\]\[10\.0\]: error_m is nan over 2 pixels"):
+        aggregate_depth_errors(frames)
