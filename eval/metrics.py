@@ -223,11 +223,13 @@ def depth_errors(pred_m, gt_m, event_mask, thresholds: Sequence[float] = (10.0, 
         raise MetricsError(f"depth prediction {pred.shape}, GT {gt.shape} and event mask {ev.shape} "
                            "must all be the same (H, W)")
     ev = ev > 0 if ev.dtype != np.bool_ else ev
+    if isinstance(thresholds, (str, bytes)) or np.ndim(thresholds) != 1:  # (a scalar: a bare 'not iterable')
+        raise MetricsError(f"depth thresholds must be a sequence of metres, got {thresholds!r}")
     out = {}
     with np.errstate(invalid="ignore"):
         base = np.isfinite(gt) & (gt > 0) & ev
     for c in thresholds:
-        c = float(c)
+        c = _number(c, "thresholds")  # (True was 1 m)
         if not c > 0:
             raise MetricsError(f"depth thresholds must be positive, got {c}")
         mask = base & (gt < c)

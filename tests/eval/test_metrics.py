@@ -515,3 +515,16 @@ def test_aggregation_refuses_a_non_finite_figure_of_a_window_with_pixels():
     frames = [{10.0: {"error_m": 1.0, "n_pixels": 5}}, {10.0: {"error_m": float("nan"), "n_pixels": 2}}]
     with pytest.raises(MetricsError, match=r"per_frame\[1\]\[10\.0\]: error_m is nan over 2 pixels"):
         aggregate_depth_errors(frames)
+
+
+def test_depth_thresholds_must_be_a_sequence_of_numbers():
+    """A scalar threshold was a bare 'float object is not iterable', a string's characters were parsed as numbers
+    (or numpy's bare ValueError), and True was a 1 m threshold."""
+    pred, gt, ev = np.ones((3, 4)), np.full((3, 4), 5.0), np.ones((3, 4))
+    for bad in (10.0, "10", [[10.0, 20.0]]):
+        with pytest.raises(MetricsError, match=r"depth thresholds must be a sequence of metres"):
+            depth_errors(pred, gt, ev, bad)
+    for bad in ([True], ["10"]):
+        with pytest.raises(TypeError, match=r"thresholds must be a real number"):
+            depth_errors(pred, gt, ev, bad)
+    assert depth_errors(pred, gt, ev, np.array([10.0]))[10.0] == {"error_m": 4.0, "n_pixels": 12}
