@@ -124,9 +124,14 @@ def flow_eval_mask(gt_px, event_count_image, protocol: FlowProtocol, outdoor: bo
         count = np.where(protocol.region_mask((h, w), False), count, 0)
     mask = protocol.region_mask((h, w), outdoor) & valid & event_mask_image(count, protocol.event_mask)
     if protocol.use_gt_valid_mask and gt_valid is not None:
-        gv = np.asarray(gt_valid, dtype=bool)
+        gv = np.asarray(gt_valid)
         if gv.shape != (h, w):
             raise MetricsError(f"gt_valid mask {gv.shape} does not match the flow's {(h, w)}")
+        if gv.dtype != np.bool_:  # (bool() of "False" or NaN is True, of 0.5 too: every pixel was kept)
+            with np.errstate(invalid="ignore"):
+                if gv.dtype.kind not in "iuf" or not np.all((gv == 0) | (gv == 1)):
+                    raise MetricsError(f"gt_valid mask must be bool (or 0 / 1), got {gv.dtype} values")
+            gv = gv.astype(bool)
         mask &= gv
     return mask
 

@@ -528,3 +528,16 @@ def test_depth_thresholds_must_be_a_sequence_of_numbers():
         with pytest.raises(TypeError, match=r"thresholds must be a real number"):
             depth_errors(pred, gt, ev, bad)
     assert depth_errors(pred, gt, ev, np.array([10.0]))[10.0] == {"error_m": 4.0, "n_pixels": 12}
+
+
+def test_gt_valid_mask_must_be_bool_or_zero_one():
+    """bool() of the strings "False", of NaN and of 0.5 is True: such a mask kept every pixel without a word."""
+    pred, gt, counts = case(POINTS[:4])
+    p = get_protocol("standard", use_gt_valid_mask=True)
+    for bad in (np.full((H, W), "False"), np.full((H, W), np.nan), np.full((H, W), 0.5)):
+        with pytest.raises(MetricsError, match=r"gt_valid mask must be bool \(or 0 / 1\)"):
+            flow_error(pred, gt, counts, p, False, gt_valid=bad)
+    gv = np.ones((H, W), np.uint8)
+    gv[50, 100] = 0
+    assert flow_error(pred, gt, counts, p, False, gt_valid=gv)["n_pixels"] == 3
+    assert flow_error(pred, gt, counts, p, False, gt_valid=gv.astype(np.float32))["n_pixels"] == 3
