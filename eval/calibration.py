@@ -854,6 +854,8 @@ def _yaml_scalar(v) -> str:
     if isinstance(v, (list, tuple)):
         return "[" + ", ".join(_yaml_scalar(x) for x in v) + "]"
     text = str(v)
+    if "\n" in text or "\r" in text:  # (written, it split the line: a camchain read_camchain refuses)
+        raise CalibrationError(f"cannot write the string {text!r} (it holds a line break)")
     if _scalar(text) != text or any(c in text for c in ":#[],'\"") or text != text.strip():
         if "'" not in text:
             return f"'{text}'"

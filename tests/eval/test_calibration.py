@@ -466,3 +466,16 @@ def test_undistort_refuses_a_bad_iteration_count_or_tolerance():
         undistort_equidistant([0.1], [0.1], K_MVSEC, tol="1e-14")
     xn, yn = undistort_equidistant(*distort_equidistant([0.3], [-0.2], K_MVSEC), K_MVSEC, iterations=np.int64(50))
     np.testing.assert_allclose([xn[0], yn[0]], [0.3, -0.2], atol=1e-12)
+
+
+def test_write_camchain_refuses_an_extra_string_with_a_line_break(tmp_path):
+    """The string was written as it is, splitting its line: the file written was one read_camchain refuses
+    ('unexpected indentation'); now nothing is written."""
+    for text in ("a\nb: 5", "a\rb"):
+        left = dataclasses.replace(MVSEC_INDOOR_FLYING_LEFT, extras={"rostopic": text})
+        with pytest.raises(CalibrationError, match=r"cannot write the string .* \(it holds a line break\)"):
+            write_camchain(tmp_path / "c.yaml", StereoCalibration(left, MVSEC_INDOOR_FLYING_RIGHT))
+        assert not (tmp_path / "c.yaml").exists()
+    left = dataclasses.replace(MVSEC_INDOOR_FLYING_LEFT, extras={"rostopic": "/davis/left/events"})
+    write_camchain(tmp_path / "c.yaml", StereoCalibration(left, MVSEC_INDOOR_FLYING_RIGHT))
+    assert read_camchain(tmp_path / "c.yaml").left.extras["rostopic"] == "/davis/left/events"
