@@ -336,7 +336,7 @@ class FlowDistSequence:
     """
 
     def __init__(self, timestamps, x_flow_dist, y_flow_dist, *, source: str = "<arrays>") -> None:
-        ts = np.asarray(timestamps, dtype=np.float64)
+        ts = np.array(timestamps, dtype=np.float64)  # (a copy: setflags below made the caller's array read-only)
         x = np.asarray(x_flow_dist)
         y = np.asarray(y_flow_dist)
         if x.ndim != 3 or x.shape != y.shape:

@@ -269,3 +269,12 @@ def test_flow_dist_sequence_refuses_nan_stamps_and_flows_that_are_no_numbers():
             FlowDistSequence([0.0, 1.0], bad, ones)
     seq = FlowDistSequence([0.0, 1.0], ones.astype(np.float32), ones.astype(np.int16))
     np.testing.assert_array_equal(seq.flow_dist(0), np.ones((2, 3, 3)))
+
+
+def test_flow_dist_sequence_leaves_the_callers_timestamps_writable():
+    """The float64 timestamps were kept as given and made read-only: the caller's own array too."""
+    ts = np.array([0.0, 1.0])
+    seq = FlowDistSequence(ts, np.ones((2, 3, 3)), np.ones((2, 3, 3)))
+    assert ts.flags.writeable and not seq.flow_dist_ts.flags.writeable
+    ts[0] = 5.0
+    assert seq.flow_dist_ts[0] == 0.0
