@@ -33,6 +33,7 @@ import torch
 from torch import Tensor
 from torch.nn import functional as F
 
+from .ops import _as_offsets
 from .torch_loss import timestamp_loss
 
 __all__ = ["charbonnier_smoothness_torch", "flow_loss", "sample_flow_at_events", "teacher_loss", "upsample_flow"]
@@ -89,8 +90,8 @@ def sample_flow_at_events(flow: Tensor, x: Tensor, y: Tensor, offsets: Tensor | 
     if flow.dim() != 4:
         raise ValueError(f"flow must be (B, C, H, W), got shape {tuple(flow.shape)}")
     num, ch, h, w = flow.shape
-    offs = torch.as_tensor(offsets, dtype=torch.int64).reshape(-1).to(flow.device)
     n = x.shape[0]
+    offs = _as_offsets(offsets, n, flow.device)
     if offs.shape[0] != num + 1 or int(offs[0]) != 0 or int(offs[-1]) != n:
         raise ValueError(f"offsets must be (B + 1,) = ({num + 1},) rising from 0 to N={n}, got {offs.tolist()}")
     counts = torch.diff(offs)
@@ -163,7 +164,7 @@ def flow_loss(flows: Sequence[Tensor], events_batch: Mapping[str, Tensor], num_b
     x, y, tau, pol = (events_batch[k] for k in ("x", "y", "tau", "pol"))
     device = finest.device
     x, y, tau, pol = (t.to(device) for t in (x, y, tau, pol))
-    offsets = torch.as_tensor(events_batch["offsets"], dtype=torch.int64).to(device)
+    offsets = _as_offsets(events_batch["offsets"], x.shape[0], device)
     per_window = float(int(num_bins) - 1)
     modes = {True: "touched", False: "none", "touched": "touched", "none": "none", "soft": "soft",
              "zero_flow": "zero_flow"}
@@ -227,7 +228,7 @@ def teacher_loss(flows: Sequence[Tensor], events_batch: Mapping[str, Tensor], nu
     if teacher.shape != (finest.shape[0], 2, *size):
         raise ValueError(f"teacher has shape {tuple(teacher.shape)}, expected {(finest.shape[0], 2, *size)}")
     x, y = events_batch["x"].to(finest.device), events_batch["y"].to(finest.device)
-    offsets = torch.as_tensor(events_batch["offsets"], dtype=torch.int64).to(finest.device)
+    offsets = _as_offsets(events_batch["offsets"], x.shape[0], finest.device)
     target = sample_flow_at_events(teacher, x, y, offsets)
     total = finest.new_zeros(())
     for flow in flows:

@@ -336,7 +336,10 @@ def _as_offsets(offsets, n: int, device) -> Tensor:
     if offsets is None:
         return torch.tensor([0, n], dtype=torch.int64, device=device)
     # (a list of floats through numpy: float64, where torch would round values over 2**24 to float32 first)
-    given = (offsets if isinstance(offsets, Tensor) else torch.as_tensor(np.asarray(offsets))).to(device).reshape(-1)
+    given = (offsets if isinstance(offsets, Tensor) else torch.as_tensor(np.asarray(offsets))).to(device)
+    if given.dim() > 1:  # (reshaped, a (2, 2) [[0, n0], [n0, N]] would read as three samples)
+        raise ValueError(f"offsets must be 1-D (B + 1,), got shape {tuple(given.shape)}")
+    given = given.reshape(-1)
     if given.is_floating_point() or given.is_complex():
         whole = torch.isfinite(given) & (given == torch.round(given)) if given.is_floating_point() else None
         if whole is None or not bool(whole.all()):

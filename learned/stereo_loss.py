@@ -32,6 +32,8 @@ import torch
 from torch import Tensor
 from torch.nn import functional as F
 
+from .ops import _as_offsets
+
 __all__ = [
     "census_transform_torch",
     "event_count_image",
@@ -47,8 +49,8 @@ def event_count_image(x: Tensor, y: Tensor, offsets: Tensor | Sequence[int], hei
     ``offsets[b]:offsets[b + 1]``); differentiable in x and y; computed in x's dtype."""
     if x.dim() != 1 or y.shape != x.shape:
         raise ValueError(f"x and y must be (N,) of one shape, got {tuple(x.shape)} and {tuple(y.shape)}")
-    offs = torch.as_tensor(offsets, dtype=torch.int64).reshape(-1).to(x.device)
     n = x.shape[0]
+    offs = _as_offsets(offsets, n, x.device)
     num = offs.shape[0] - 1
     if num < 1 or int(offs[0]) != 0 or int(offs[-1]) != n or bool((torch.diff(offs) < 0).any()):
         raise ValueError(f"offsets must rise from 0 to N={n}, got {offs.tolist()}")

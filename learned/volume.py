@@ -24,6 +24,7 @@ from torch import Tensor
 from cmax.events import Events, EventsError
 
 from ._checks import nonfinite_names
+from .ops import _as_offsets
 
 __all__ = ["batched_event_volume", "event_volume", "event_volume_from_events"]
 
@@ -87,8 +88,8 @@ def batched_event_volume(x: Tensor, y: Tensor, t: Tensor, p: Tensor, offsets: Te
     device = x.device
     nb, h, w = int(num_bins), int(height), int(width)
     hw = h * w
-    offs = torch.as_tensor(offsets, dtype=torch.int64).reshape(-1).cpu()
     n = x.shape[0]
+    offs = _as_offsets(offsets, n, "cpu")
     if offs.shape[0] < 2 or int(offs[0]) != 0 or int(offs[-1]) != n or bool((torch.diff(offs) < 0).any()):
         raise ValueError(f"offsets must rise from 0 to N={n} with at least one sample, got {offs.tolist()}")
     num = offs.shape[0] - 1

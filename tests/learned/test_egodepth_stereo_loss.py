@@ -108,6 +108,8 @@ def test_count_image_equals_naive_splat_and_gradcheck():
     np.testing.assert_allclose(img[1, 0].numpy(), naive.splat(x[25:], y[25:], 6, 9)[0], atol=1e-12)
     xt, yt = _t(x[:8]).requires_grad_(), _t(y[:8]).requires_grad_()
     assert torch.autograd.gradcheck(lambda a, b: event_count_image(a, b, [0, 8], 6, 9), (xt, yt))
+    with pytest.raises(ValueError, match="offsets must be whole numbers of events"):  # (was truncated to 25)
+        event_count_image(_t(x), _t(y), [0, 25.5, 40], 6, 9)
 
 
 def _naive_consistency(dl, dr):

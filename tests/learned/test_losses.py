@@ -8,7 +8,13 @@ import torch
 
 from cmax.smoothness import charbonnier_smoothness
 from cmax.synthetic import make_window
-from learned.losses import charbonnier_smoothness_torch, flow_loss, sample_flow_at_events, upsample_flow
+from learned.losses import (
+    charbonnier_smoothness_torch,
+    flow_loss,
+    sample_flow_at_events,
+    teacher_loss,
+    upsample_flow,
+)
 from learned.torch_loss import timestamp_loss
 
 
@@ -62,6 +68,14 @@ def test_sampling_bad_offsets():
     flow = torch.zeros(2, 2, 4, 4)
     with pytest.raises(ValueError, match="offsets"):
         sample_flow_at_events(flow, torch.zeros(3), torch.zeros(3), [0, 3])
+    with pytest.raises(ValueError, match="offsets must be whole numbers of events"):  # (was truncated to 1)
+        sample_flow_at_events(flow, torch.zeros(3), torch.zeros(3), [0, 1.5, 3])
+    batch = {"x": torch.zeros(3), "y": torch.zeros(3), "tau": torch.zeros(3), "pol": torch.zeros(3, dtype=torch.int64),
+             "offsets": [0, 1.5, 3], "teacher": flow}
+    with pytest.raises(ValueError, match="offsets must be whole numbers of events"):
+        flow_loss([flow], batch, 5)
+    with pytest.raises(ValueError, match="offsets must be whole numbers of events"):
+        teacher_loss([flow], batch, 5)
 
 
 def test_upsample_scales_values():

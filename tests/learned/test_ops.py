@@ -269,6 +269,8 @@ def test_bad_input():
         batched_timestamp_loss_op(x, y, tau, pol, u, v, [0, 16777217.5, 2e7], H, W)  # not rounded first
     with pytest.raises(ValueError, match="offsets must be whole numbers of events"):
         batched_timestamp_loss_op(x, y, tau, pol, u, v, torch.tensor([0.0, float("nan"), 10.0]), H, W)
+    with pytest.raises(ValueError, match=r"offsets must be 1-D \(B \+ 1,\), got shape \(2, 2\)"):
+        batched_timestamp_loss_op(x, y, tau, pol, u, v, [[0, 4], [4, 10]], H, W)  # was read as three samples
     whole = batched_timestamp_loss_op(x, y, tau, pol, u, v, torch.tensor([0.0, 4.0, 10.0]), H, W)
     assert torch.equal(whole, batched_timestamp_loss_op(x, y, tau, pol, u, v, [0, 4, 10], H, W))
     with pytest.raises(ValueError, match="reduction"):

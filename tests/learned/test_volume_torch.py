@@ -115,6 +115,8 @@ def test_bad_input():
         event_volume(x, y[:3], t, p, 4, H, W)
     with pytest.raises(ValueError, match="offsets"):
         batched_event_volume(x, y, t, p, [0, 2, 4], 4, H, W)
+    with pytest.raises(ValueError, match="offsets must be whole numbers of events"):  # (was truncated to 2)
+        batched_event_volume(x, y, t, p, [0, 2.5, 5], 4, H, W)
     with pytest.raises(EventsError, match="sensor_size"):
         event_volume_from_events(ev, 4)
     # non-integer sizes are not truncated, NaN/inf coordinates, times and bounds are not dropped silently
