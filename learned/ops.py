@@ -31,6 +31,7 @@ event lies in). Second derivatives are not supported.
 
 from __future__ import annotations
 
+import math
 import os
 import threading
 from collections.abc import Sequence
@@ -41,6 +42,8 @@ import torch
 from torch import Tensor
 
 from cmax.loss_kernels import TimestampLoss, normalize_mode
+
+from ._checks import is_count, is_number
 
 __all__ = [
     "NonFiniteInputError",
@@ -324,12 +327,24 @@ def _check_inputs(x, y, tau, pol, u, v, offsets, height, width, tau_refs, eps):
         raise TypeError(f"pol must be an integer channel tensor (0/1), got {pol.dtype}")
     if offsets.dim() != 1 or offsets.shape[0] < 2:
         raise ValueError(f"offsets must be 1-D (B + 1,) with B >= 1, got shape {tuple(offsets.shape)}")
-    if int(height) < 1 or int(width) < 1:
-        raise ValueError(f"image size must be positive, got {height} x {width}")
-    if len(tau_refs) == 0:
+    _check_settings(height, width, tau_refs, eps)
+
+
+def _check_settings(height, width, tau_refs, eps) -> None:
+    """The loss's settings, as both backends and their modules need them: whole sizes (int() took 9.5 as 9
+    and the text "9" as 9), finite reference times and eps (the torch backend gave NaN or 0 for them)."""
+    if not (is_count(height, 1) and is_count(width, 1)):
+        raise ValueError(f"image size must be positive whole numbers, got {height!r} x {width!r}")
+    try:
+        refs = [float(t) for t in tau_refs]
+    except (TypeError, ValueError):
+        raise TypeError(f"tau_refs must be a sequence of numbers, got {tau_refs!r}") from None
+    if len(refs) == 0:
         raise ValueError("at least one reference time is needed")
-    if not eps >= 0:
-        raise ValueError(f"eps must be >= 0, got {eps}")
+    if not all(math.isfinite(t) for t in refs):
+        raise ValueError(f"tau_refs must be finite, got {refs}")
+    if not (is_number(eps) and eps >= 0):
+        raise ValueError(f"eps must be a finite number >= 0, got {eps!r}")
 
 
 def _as_offsets(offsets, n: int, device) -> Tensor:
@@ -404,6 +419,7 @@ class NumbaTimestampLoss(torch.nn.Module):
         super().__init__()
         if reduction not in _REDUCTIONS:
             raise ValueError(f"reduction must be one of {_REDUCTIONS}, got {reduction!r}")
+        _check_settings(height, width, tau_refs, eps)  # here, not at the first forward
         self.height, self.width = int(height), int(width)
         self.tau_refs = tuple(float(t) for t in tau_refs)
         self.eps, self.normalize, self.reduction = float(eps), normalize_mode(normalize), reduction

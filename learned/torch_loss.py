@@ -38,6 +38,7 @@ from .ops import (
     NonFiniteInputError,
     _as_offsets,
     _check_inputs,
+    _check_settings,
     batched_timestamp_loss_op,
     reduce_losses,
 )
@@ -187,6 +188,7 @@ class TimestampLossModule(torch.nn.Module):
         if reduction not in _REDUCTIONS:
             raise ValueError(f"reduction must be one of {_REDUCTIONS}, got {reduction!r}")
         pick_backend(backend, "cpu")  # validates the name
+        _check_settings(height, width, tau_refs, eps)  # here, not at the first forward
         self.height, self.width = int(height), int(width)
         self.tau_refs = tuple(float(t) for t in tau_refs)
         self.eps, self.normalize = float(eps), normalize_mode(normalize)

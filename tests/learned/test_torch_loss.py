@@ -9,7 +9,7 @@ import torch
 
 import learned.torch_loss as tl
 from cmax.loss_kernels import timestamp_loss as cmax_loss
-from learned.ops import NonFiniteInputError, batched_timestamp_loss_op
+from learned.ops import NonFiniteInputError, NumbaTimestampLoss, batched_timestamp_loss_op
 from learned.torch_loss import TimestampLossModule, pick_backend, timestamp_loss, timestamp_loss_torch
 from tests import naive
 
@@ -192,6 +192,23 @@ def test_module_and_bad_input():
         TimestampLossModule(H, W, backend="gpu")
     with pytest.raises(ValueError, match="1-D"):
         timestamp_loss_torch(x[None], y, tau, pol, u, v, H, W)
+    # settings: the torch backend gave a NaN loss for a NaN reference time and 0 for eps = inf, and both
+    # backends took a height of 6.5 as 6; the modules refuse them when made, not at their first call
+    for backend in ("torch", "numba"):
+        with pytest.raises(ValueError, match="tau_refs must be finite"):
+            timestamp_loss(x, y, tau, pol, u, v, H, W, tau_refs=(0.0, float("nan")), backend=backend)
+        with pytest.raises(ValueError, match="eps must be a finite number >= 0"):
+            timestamp_loss(x, y, tau, pol, u, v, H, W, eps=float("inf"), backend=backend)
+        with pytest.raises(ValueError, match="image size must be positive whole numbers"):
+            timestamp_loss(x, y, tau, pol, u, v, H + 0.5, W, backend=backend)
+        with pytest.raises(TypeError, match="tau_refs must be a sequence of numbers"):
+            timestamp_loss(x, y, tau, pol, u, v, H, W, tau_refs=0.5, backend=backend)
+    with pytest.raises(ValueError, match="image size must be positive whole numbers"):
+        TimestampLossModule(0, W)
+    with pytest.raises(ValueError, match="eps must be a finite number >= 0"):
+        NumbaTimestampLoss(H, W, eps=-1.0)
+    torch.testing.assert_close(timestamp_loss_torch(x, y, tau, pol, u, v, H, W, tau_refs=torch.tensor([0.0, 1.0])),
+                               timestamp_loss_torch(x, y, tau, pol, u, v, H, W), rtol=0, atol=0)
     # NaN / inf in any coordinate, time or flow: the numba op's error, not a silent NaN loss
     for i, name in ((0, "x"), (1, "y"), (2, "tau"), (4, "u"), (5, "v")):
         for bad in (float("nan"), float("inf")):
