@@ -33,6 +33,8 @@ from torch.nn import functional as F
 
 from cmax.se3 import rotation_log
 
+from ._checks import is_count
+
 __all__ = [
     "crop_intrinsics",
     "depth_from_disparity",
@@ -113,8 +115,8 @@ def flow_from_disparity_pose(disp_px: Tensor, pose: Tensor, intrinsics: Tensor, 
     n, _, h, w = disp_px.shape
     if pose.shape != (n, 6):
         raise ValueError(f"pose must be (N, 6) = ({n}, 6), got {tuple(pose.shape)}")
-    if int(num_bins) < 2:
-        raise ValueError(f"num_bins must be >= 2, got {num_bins}")
+    if not is_count(num_bins, 2):  # (int() took 5.5 as 5, and the text "5" as 5)
+        raise ValueError(f"num_bins must be an integer >= 2, got {num_bins!r}")
     dtype, device = disp_px.dtype, disp_px.device
     k = _check_intrinsics(intrinsics, n).to(dtype=dtype, device=device)
     b = torch.as_tensor(baseline_m, dtype=dtype, device=device).reshape(-1)

@@ -58,6 +58,7 @@ import torch
 from torch import Tensor
 from torch.nn import functional as F
 
+from ._checks import is_count
 from .egodepth_geometry import flow_from_disparity_pose, upsample_disparity
 from .losses import charbonnier_smoothness_torch, sample_flow_at_events
 from .stereo_loss import event_count_image, lr_consistency_loss, soft_census_transform_torch, stereo_census_loss
@@ -131,8 +132,8 @@ def egodepth_loss(out_left: Mapping, out_right: Mapping, batch: Mapping, num_bin
         if "volume" not in batch["left"]:
             raise ValueError("egodepth_loss: pass num_bins (batch['left'] has no 'volume' to read it from)")
         num_bins = int(batch["left"]["volume"].shape[1])
-    if int(num_bins) < 2:
-        raise ValueError(f"num_bins must be >= 2, got {num_bins}")
+    if not is_count(num_bins, 2):  # (int() took 5.5 as 5, and the text "5" as 5)
+        raise ValueError(f"num_bins must be an integer >= 2, got {num_bins!r}")
     if not (lambda_outside >= 0 and math.isfinite(lambda_outside)):
         raise ValueError(f"lambda_outside must be a finite number >= 0, got {lambda_outside}")
     if not (outside_margin_px >= 0 and math.isfinite(outside_margin_px)):

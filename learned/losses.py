@@ -33,6 +33,7 @@ import torch
 from torch import Tensor
 from torch.nn import functional as F
 
+from ._checks import is_count
 from .ops import _as_offsets
 from .torch_loss import timestamp_loss
 
@@ -152,8 +153,8 @@ def flow_loss(flows: Sequence[Tensor], events_batch: Mapping[str, Tensor], num_b
         if "volume" not in events_batch:
             raise ValueError("flow_loss: pass num_bins (events_batch has no 'volume' to read it from)")
         num_bins = int(events_batch["volume"].shape[1])
-    if int(num_bins) < 2:
-        raise ValueError(f"num_bins must be >= 2, got {num_bins}")
+    if not is_count(num_bins, 2):  # (int() took 5.5 as 5, and the text "5" as 5)
+        raise ValueError(f"num_bins must be an integer >= 2, got {num_bins!r}")
     weights = [1.0] * len(flows) if scale_weights is None else [float(s) for s in scale_weights]
     if len(weights) != len(flows):
         raise ValueError(f"scale_weights has {len(weights)} entries for {len(flows)} flows")
@@ -172,9 +173,9 @@ def flow_loss(flows: Sequence[Tensor], events_batch: Mapping[str, Tensor], num_b
         raise ValueError(f"normalize must be True, False, 'touched', 'soft', 'none' or 'zero_flow', got "
                          f"{normalize!r}")
     mode = modes[normalize]
+    if not is_count(canvas_margin_px, 0):  # (int() took 1.5 as 1)
+        raise ValueError(f"canvas_margin_px must be an integer >= 0, got {canvas_margin_px!r}")
     margin = int(canvas_margin_px)
-    if margin < 0:
-        raise ValueError(f"canvas_margin_px must be >= 0, got {canvas_margin_px}")
     canvas = (size[0] + 2 * margin, size[1] + 2 * margin)
     xc, yc = (x + margin, y + margin) if margin else (x, y)
 
@@ -222,6 +223,10 @@ def teacher_loss(flows: Sequence[Tensor], events_batch: Mapping[str, Tensor], nu
     """
     if "teacher" not in events_batch:
         raise KeyError("teacher_loss: events_batch has no 'teacher' (use EventWindowDataset(teacher_files=...))")
+    if len(flows) == 0:
+        raise ValueError("teacher_loss needs at least one flow")
+    if not is_count(num_bins, 2):  # (a num_bins of 1 gave 0 px per window: the distance to the teacher alone)
+        raise ValueError(f"num_bins must be an integer >= 2, got {num_bins!r}")
     finest = flows[-1]
     size = (int(finest.shape[2]), int(finest.shape[3]))
     teacher = events_batch["teacher"].to(finest.device, finest.dtype)

@@ -138,6 +138,8 @@ def test_bad_shapes():
         flow_from_disparity_pose(torch.ones(2, 1, 3, 3), torch.zeros(1, 6), K[0], B_M, 9)
     with pytest.raises(ValueError, match="intrinsics"):
         flow_from_disparity_pose(torch.ones(1, 1, 3, 3), torch.zeros(1, 6), torch.ones(3), B_M, 9)
+    with pytest.raises(ValueError, match="num_bins must be an integer >= 2, got 9.5"):  # (was taken as 9)
+        flow_from_disparity_pose(torch.ones(1, 1, 3, 3), torch.zeros(1, 6), K[0], B_M, 9.5)
 
 
 def test_gradcheck_flow():

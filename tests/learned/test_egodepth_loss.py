@@ -89,6 +89,8 @@ def test_missing_keys():
         egodepth_loss(_outputs(rng), _outputs(rng), b, 5)
     with pytest.raises(KeyError, match="'pose'"):
         egodepth_loss({"disparity": []}, _outputs(rng), _batch(4), 5)
+    with pytest.raises(ValueError, match="num_bins must be an integer >= 2, got 5.5"):  # (was taken as 5)
+        egodepth_loss(_outputs(rng), _outputs(rng), _batch(4), 5.5)
 
 
 @pytest.fixture(scope="module")

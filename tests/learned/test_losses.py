@@ -76,6 +76,17 @@ def test_sampling_bad_offsets():
         flow_loss([flow], batch, 5)
     with pytest.raises(ValueError, match="offsets must be whole numbers of events"):
         teacher_loss([flow], batch, 5)
+    # sizes are not truncated (5.5 bins read as 5, a 1.5 px margin as 1), nor a teacher term of 1 bin (0 px per
+    # window) or of no flow (an IndexError) computed
+    batch["offsets"] = [0, 1, 3]
+    with pytest.raises(ValueError, match="num_bins must be an integer >= 2, got 5.5"):
+        flow_loss([flow], batch, 5.5)
+    with pytest.raises(ValueError, match="canvas_margin_px must be an integer >= 0, got 1.5"):
+        flow_loss([flow], batch, 5, canvas_margin_px=1.5)
+    with pytest.raises(ValueError, match="num_bins must be an integer >= 2, got 1"):
+        teacher_loss([flow], batch, 1)
+    with pytest.raises(ValueError, match="teacher_loss needs at least one flow"):
+        teacher_loss([], batch, 5)
 
 
 def test_upsample_scales_values():
