@@ -33,8 +33,8 @@ import torch
 from torch import Tensor
 from torch.nn import functional as F
 
-from ._checks import is_count
-from .ops import _as_offsets
+from ._checks import is_count, nonfinite_names
+from .ops import NonFiniteInputError, _as_offsets
 from .torch_loss import timestamp_loss
 
 __all__ = ["charbonnier_smoothness_torch", "flow_loss", "sample_flow_at_events", "teacher_loss", "upsample_flow"]
@@ -88,8 +88,16 @@ def sample_flow_at_events(flow: Tensor, x: Tensor, y: Tensor, offsets: Tensor | 
     """Bilinear samples (N_events, 2) of flow (B, 2, H, W) at event positions (x = column, y = row, pixel
     centres at integer coordinates; border value outside); event i belongs to sample b with
     ``offsets[b] <= i < offsets[b + 1]``. Differentiable in ``flow`` (``grid_sample``)."""
+    for name, t in (("flow", flow), ("x", x), ("y", y)):
+        if not isinstance(t, Tensor):
+            raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
     if flow.dim() != 4:
         raise ValueError(f"flow must be (B, C, H, W), got shape {tuple(flow.shape)}")
+    if x.dim() != 1 or y.shape != x.shape:
+        raise ValueError(f"x and y must be (N,) of one shape, got {tuple(x.shape)} and {tuple(y.shape)}")
+    bad = nonfinite_names((("x", x), ("y", y)))
+    if bad:  # (grid_sample gives a NaN position a finite value: the flow of some other pixel)
+        raise NonFiniteInputError(f"sample_flow_at_events: {bad[0]} holds NaN/inf")
     num, ch, h, w = flow.shape
     n = x.shape[0]
     offs = _as_offsets(offsets, n, flow.device)

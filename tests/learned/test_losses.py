@@ -15,6 +15,7 @@ from learned.losses import (
     teacher_loss,
     upsample_flow,
 )
+from learned.ops import NonFiniteInputError
 from learned.torch_loss import timestamp_loss
 
 
@@ -87,6 +88,17 @@ def test_sampling_bad_offsets():
         teacher_loss([flow], batch, 1)
     with pytest.raises(ValueError, match="teacher_loss needs at least one flow"):
         teacher_loss([], batch, 5)
+
+
+def test_sampling_bad_positions():
+    flow = torch.zeros(1, 2, 4, 4)
+    with pytest.raises(ValueError, match=r"x and y must be \(N,\) of one shape, got \(3,\) and \(2,\)"):
+        sample_flow_at_events(flow, torch.zeros(3), torch.zeros(2), [0, 3])  # (a raw torch.stack error before)
+    with pytest.raises(TypeError, match="x must be a torch.Tensor, got ndarray"):
+        sample_flow_at_events(flow, np.zeros(3), torch.zeros(3), [0, 3])
+    for bad in (float("nan"), float("inf")):  # (sampled as some pixel's flow before)
+        with pytest.raises(NonFiniteInputError, match="y holds NaN/inf"):
+            sample_flow_at_events(flow, torch.zeros(3), torch.tensor([0.0, bad, 1.0]), [0, 3])
 
 
 def test_upsample_scales_values():
