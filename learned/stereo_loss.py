@@ -32,6 +32,7 @@ import torch
 from torch import Tensor
 from torch.nn import functional as F
 
+from ._checks import is_count
 from .ops import _as_offsets
 
 __all__ = [
@@ -54,6 +55,8 @@ def event_count_image(x: Tensor, y: Tensor, offsets: Tensor | Sequence[int], hei
     num = offs.shape[0] - 1
     if num < 1 or int(offs[0]) != 0 or int(offs[-1]) != n or bool((torch.diff(offs) < 0).any()):
         raise ValueError(f"offsets must rise from 0 to N={n}, got {offs.tolist()}")
+    if not (is_count(height, 1) and is_count(width, 1)):  # (int() took 6.5 as 6; a 0 was an IndexError)
+        raise ValueError(f"image size must be positive whole numbers, got {height!r} x {width!r}")
     h, w = int(height), int(width)
     batch = torch.repeat_interleave(torch.arange(num, device=x.device), torch.diff(offs), output_size=n)
     x0 = torch.floor(x).detach()
@@ -135,6 +138,8 @@ def warp_by_disparity(img: Tensor, disp: Tensor, sign: float, offset_px=0.0) -> 
     n, c, h, w = img.shape
     xs = torch.arange(w, dtype=disp.dtype, device=disp.device).view(1, 1, 1, w)
     off = torch.as_tensor(offset_px, dtype=disp.dtype, device=disp.device).reshape(-1, 1, 1, 1)
+    if off.shape[0] not in (1, n):  # (a raw broadcasting error otherwise)
+        raise ValueError(f"offset_px must be a number or one per sample ({n},), got {off.shape[0]} values")
     xq = xs + float(sign) * disp + off
     valid = ((xq >= 0) & (xq <= w - 1)).to(img.dtype).detach()
     if w == 1:

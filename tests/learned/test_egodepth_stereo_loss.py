@@ -110,6 +110,13 @@ def test_count_image_equals_naive_splat_and_gradcheck():
     assert torch.autograd.gradcheck(lambda a, b: event_count_image(a, b, [0, 8], 6, 9), (xt, yt))
     with pytest.raises(ValueError, match="offsets must be whole numbers of events"):  # (was truncated to 25)
         event_count_image(_t(x), _t(y), [0, 25.5, 40], 6, 9)
+    for h in (6.5, 0):  # (6.5 was taken as 6, 0 was a raw IndexError)
+        with pytest.raises(ValueError, match="image size must be positive whole numbers"):
+            event_count_image(_t(x), _t(y), [0, 25, 40], h, 9)
+    img, disp = torch.zeros(2, 1, 3, 4), torch.zeros(2, 1, 3, 4)
+    with pytest.raises(ValueError, match=r"offset_px must be a number or one per sample \(2,\), got 3 values"):
+        warp_by_disparity(img, disp, -1.0, torch.zeros(3))  # (a raw broadcasting error before)
+    assert torch.equal(warp_by_disparity(img, disp, -1.0, torch.zeros(2))[0], img)
 
 
 def _naive_consistency(dl, dr):
