@@ -140,10 +140,19 @@ def flow_from_disparity_pose(disp_px: Tensor, pose: Tensor, intrinsics: Tensor, 
     return flow / float(int(num_bins) - 1)
 
 
+def _host64(a, name: str, item: tuple[int, ...]) -> np.ndarray:
+    """``a`` (an array, a tensor, one that requires grad included, or nested lists) as a float64 numpy array
+    of shape (N, *item); a shape whose trailing sizes are not ``item`` is a ValueError naming ``a``."""
+    arr = np.asarray(a.detach().cpu() if isinstance(a, Tensor) else a, dtype=np.float64)
+    if arr.ndim < len(item) or arr.shape[arr.ndim - len(item):] != item:
+        raise ValueError(f"{name} must be (N, {', '.join(map(str, item))}) or {item}, got shape {arr.shape}")
+    return arr.reshape(-1, *item)
+
+
 def pose_to_relative_motion(pose) -> tuple[np.ndarray, np.ndarray]:
     """The camera's relative pose ``(R_rel (N, 3, 3), t_rel (N, 3))`` over the window (``T_c0_c1``, the
     convention of :mod:`eval.evaluate`) from network poses (N, 6): ``R_rel = R^T``, ``t_rel = -R^T T``."""
-    p = torch.as_tensor(pose, dtype=torch.float64).reshape(-1, 6)
+    p = torch.as_tensor(_host64(pose, "pose", (6,)))
     r = euler_to_matrix(p[:, :3])
     rt = r.transpose(1, 2)
     t = -(rt @ p[:, 3:].unsqueeze(2))[:, :, 0]
@@ -155,8 +164,8 @@ def relative_motion_to_pose(r_rel, t_rel) -> np.ndarray:
     (N, 3))`` (``T_c0_c1``): the inverse of :func:`pose_to_relative_motion` (``R = R_rel^T``, ``T = -R
     t_rel``; Euler angles of ``R = R_z(phi) R_y(beta) R_x(psi)`` with ``|beta| < pi / 2``). For ground
     truth in the network's terms (e.g. ``benchmarks/egodepth_loss_landscape.py``)."""
-    rr = np.asarray(r_rel, dtype=np.float64).reshape(-1, 3, 3)
-    tt = np.asarray(t_rel, dtype=np.float64).reshape(-1, 3)
+    rr = _host64(r_rel, "r_rel", (3, 3))
+    tt = _host64(t_rel, "t_rel", (3,))
     if rr.shape[0] != tt.shape[0]:
         raise ValueError(f"{rr.shape[0]} rotations for {tt.shape[0]} translations")
     r = np.swapaxes(rr, 1, 2)
@@ -171,4 +180,4 @@ def relative_motion_to_pose(r_rel, t_rel) -> np.ndarray:
 def rotation_matrix_to_rotvec(r) -> np.ndarray:
     """Rotation vectors (N, 3) (axis times angle, rad) of rotation matrices (N, 3, 3) (log map; angles up to
     pi): :func:`cmax.se3.rotation_log`."""
-    return rotation_log(np.asarray(r, dtype=np.float64).reshape(-1, 3, 3))
+    return rotation_log(_host64(r, "r", (3, 3)))

@@ -110,6 +110,21 @@ def test_relative_motion_to_pose_inverts_pose_to_relative_motion():
     np.testing.assert_allclose(relative_motion_to_pose(r_rel, t_rel), pose, atol=1e-12)
     with pytest.raises(ValueError, match="2 rotations for 3 translations"):
         relative_motion_to_pose(r_rel[:2], t_rel[:3])
+    # a pose tensor straight from the network (requires grad) is read, not refused by numpy()
+    grad_pose = torch.tensor(pose, requires_grad=True)
+    for got, want in zip(pose_to_relative_motion(grad_pose), (r_rel, t_rel), strict=True):
+        np.testing.assert_array_equal(got, want)
+    np.testing.assert_array_equal(relative_motion_to_pose(torch.tensor(r_rel, requires_grad=True), t_rel),
+                                  relative_motion_to_pose(r_rel, t_rel))
+    np.testing.assert_array_equal(rotation_matrix_to_rotvec(torch.tensor(r_rel, requires_grad=True)),
+                                  rotation_matrix_to_rotvec(r_rel))
+    # shapes that only reshaped by chance (12 numbers as two poses) or not at all (a raw reshape error)
+    with pytest.raises(ValueError, match=r"pose must be \(N, 6\) or \(6,\), got shape \(12,\)"):
+        pose_to_relative_motion(np.zeros(12))
+    with pytest.raises(ValueError, match=r"t_rel must be \(N, 3\) or \(3,\), got shape \(4,\)"):
+        relative_motion_to_pose(np.eye(3), np.zeros(4))
+    with pytest.raises(ValueError, match=r"r must be \(N, 3, 3\) or \(3, 3\), got shape \(9,\)"):
+        rotation_matrix_to_rotvec(np.zeros(9))
 
 
 def test_rotvec_matches_scipy():
