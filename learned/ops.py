@@ -285,9 +285,14 @@ def concat_samples(samples: Sequence[Sequence[Tensor]]) -> tuple[list[Tensor], T
     if len(samples) == 0:
         raise ValueError("concat_samples needs at least one sample")
     k = len(samples[0])
+    if k == 0:
+        raise ValueError("concat_samples: sample 0 has no tensors")
     for b, s in enumerate(samples):
         if len(s) != k:
             raise ValueError(f"sample {b} has {len(s)} tensors, sample 0 has {k}")
+        for t in s:
+            if not isinstance(t, Tensor):
+                raise TypeError(f"sample {b}: every entry must be a torch.Tensor, got {type(t).__name__}")
         if any(t.dim() != 1 or t.shape[0] != s[0].shape[0] for t in s):
             raise ValueError(f"sample {b}: tensors must be 1-D of one length, got {[tuple(t.shape) for t in s]}")
     cols = [torch.cat([s[j] for s in samples]) for j in range(k)]

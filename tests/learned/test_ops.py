@@ -283,6 +283,10 @@ def test_bad_input():
         offsets_from_sizes([3, -1])
     with pytest.raises(ValueError, match="one length"):
         concat_samples([(x, y), (x, y[:4])])
+    with pytest.raises(TypeError, match="sample 1: every entry must be a torch.Tensor, got ndarray"):
+        concat_samples([(x, y), (x, y.numpy())])  # (a raw AttributeError before)
+    with pytest.raises(ValueError, match="sample 0 has no tensors"):
+        concat_samples([()])  # (a raw IndexError before)
 
 
 @pytest.mark.skipif(os.environ.get("CMAX_TEST_INDUCTOR") != "1",
