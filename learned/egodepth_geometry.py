@@ -110,11 +110,17 @@ def flow_from_disparity_pose(disp_px: Tensor, pose: Tensor, intrinsics: Tensor, 
     ``min_disparity_px`` are clamped to it (a saturated sigmoid would otherwise put points at infinity
     and make the flow NaN). Differentiable in ``disp_px`` and ``pose``; computed in their dtype.
     """
+    for name, t in (("disp_px", disp_px), ("pose", pose)):
+        if not isinstance(t, Tensor):
+            raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
     if disp_px.dim() != 4 or disp_px.shape[1] != 1:
         raise ValueError(f"disparity must be (N, 1, H, W), got shape {tuple(disp_px.shape)}")
     n, _, h, w = disp_px.shape
     if pose.shape != (n, 6):
         raise ValueError(f"pose must be (N, 6) = ({n}, 6), got {tuple(pose.shape)}")
+    if not disp_px.is_floating_point() or pose.dtype != disp_px.dtype:  # (a raw matmul dtype error otherwise)
+        raise TypeError(f"disp_px and pose must be floating-point tensors of one dtype, got {disp_px.dtype} and "
+                        f"{pose.dtype}")
     if not is_count(num_bins, 2):  # (int() took 5.5 as 5, and the text "5" as 5)
         raise ValueError(f"num_bins must be an integer >= 2, got {num_bins!r}")
     dtype, device = disp_px.dtype, disp_px.device

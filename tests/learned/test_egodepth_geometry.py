@@ -155,6 +155,13 @@ def test_bad_shapes():
         flow_from_disparity_pose(torch.ones(1, 1, 3, 3), torch.zeros(1, 6), torch.ones(3), B_M, 9)
     with pytest.raises(ValueError, match="num_bins must be an integer >= 2, got 9.5"):  # (was taken as 9)
         flow_from_disparity_pose(torch.ones(1, 1, 3, 3), torch.zeros(1, 6), K[0], B_M, 9.5)
+    # (raw 'expected scalar type' matmul errors, and an AttributeError for numpy, before)
+    with pytest.raises(TypeError, match="disp_px and pose must be floating-point tensors of one dtype"):
+        flow_from_disparity_pose(torch.ones(1, 1, 3, 3, dtype=torch.float64), torch.zeros(1, 6), K[0], B_M, 9)
+    with pytest.raises(TypeError, match="disp_px and pose must be floating-point tensors of one dtype"):
+        flow_from_disparity_pose(torch.ones(1, 1, 3, 3, dtype=torch.int64), torch.zeros(1, 6), K[0], B_M, 9)
+    with pytest.raises(TypeError, match="pose must be a torch.Tensor, got ndarray"):
+        flow_from_disparity_pose(torch.ones(1, 1, 3, 3), np.zeros((1, 6)), K[0], B_M, 9)
 
 
 def test_gradcheck_flow():
