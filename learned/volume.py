@@ -85,6 +85,9 @@ def batched_event_volume(x: Tensor, y: Tensor, t: Tensor, p: Tensor, offsets: Te
             times or bounds.
     """
     _check(x, y, t, p, num_bins, height, width)
+    if not (isinstance(accumulate_dtype, torch.dtype) and accumulate_dtype.is_floating_point):
+        # (an integer dtype truncated every fractional weight: a volume of zeros)
+        raise TypeError(f"accumulate_dtype must be a floating-point torch.dtype, got {accumulate_dtype!r}")
     device = x.device
     nb, h, w = int(num_bins), int(height), int(width)
     hw = h * w

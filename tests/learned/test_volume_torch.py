@@ -117,6 +117,9 @@ def test_bad_input():
         batched_event_volume(x, y, t, p, [0, 2, 4], 4, H, W)
     with pytest.raises(ValueError, match="offsets must be whole numbers of events"):  # (was truncated to 2)
         batched_event_volume(x, y, t, p, [0, 2.5, 5], 4, H, W)
+    for dtype in (torch.int64, "float64"):  # (int64: every fractional weight truncated, a volume of zeros)
+        with pytest.raises(TypeError, match="accumulate_dtype must be a floating-point torch.dtype"):
+            event_volume(x, y, t, p, 4, H, W, accumulate_dtype=dtype)
     with pytest.raises(EventsError, match="sensor_size"):
         event_volume_from_events(ev, 4)
     # non-integer sizes are not truncated, NaN/inf coordinates, times and bounds are not dropped silently
