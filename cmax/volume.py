@@ -172,11 +172,14 @@ def event_volume(events: Events, num_bins: int = 9, sensor_size: tuple[int, int]
     # values, written out of bounds: a segfault); numba's own failure named neither argument
     values = channels * height * width
     needed = values * (8 * threads + 4)
-    what = (f"num_bins={int(num_bins)}{' (split_polarity: twice the channels)' if split_polarity else ''} on the "
-            f"{height}x{width} sensor_size make a volume of {values:,} values ({needed / 2**30:.3g} GiB with "
-            f"{threads} thread(s)' buffers)")
+
+    def what() -> str:  # (worded only for an error: the volume of every training sample passes here)
+        return (f"num_bins={int(num_bins)}{' (split_polarity: twice the channels)' if split_polarity else ''} on "
+                f"the {height}x{width} sensor_size make a volume of {values:,} values ({needed / 2**30:.3g} GiB "
+                f"with {threads} thread(s)' buffers)")
+
     if needed > np.iinfo(np.intp).max:
-        raise EventsError(f"{what}: beyond any memory")
+        raise EventsError(f"{what()}: beyond any memory")
     # (float() read the string "0" as 0 s and True as 1 s; an empty window's are checked too)
     t0 = None if t0_s is None else _number(t0_s, "t0_s")
     t1 = None if t1_s is None else _number(t1_s, "t1_s")
@@ -184,7 +187,7 @@ def event_volume(events: Events, num_bins: int = 9, sensor_size: tuple[int, int]
         try:  # (numpy's own MemoryError named neither argument)
             return np.zeros((channels, height, width), dtype=np.float32)
         except MemoryError as exc:
-            raise MemoryError(f"{what}: not enough memory") from exc
+            raise MemoryError(f"{what()}: not enough memory") from exc
     t0 = float(events.t[0]) if t0 is None else t0
     t1 = float(events.t[-1]) if t1 is None else t1
     if not (np.isfinite(t0) and np.isfinite(t1)):
@@ -198,4 +201,4 @@ def event_volume(events: Events, num_bins: int = 9, sensor_size: tuple[int, int]
         return _volume_kernel(events.x, events.y, events.t, events.p, t0, t1, int(num_bins), height, width,
                               bool(split_polarity), threads)
     except MemoryError as exc:
-        raise MemoryError(f"{what}: not enough memory") from exc
+        raise MemoryError(f"{what()}: not enough memory") from exc
