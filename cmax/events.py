@@ -13,6 +13,7 @@ time relies on it.
 
 from __future__ import annotations
 
+import gzip
 import numbers
 import warnings
 import zipfile
@@ -34,9 +35,14 @@ __all__ = [
     "from_arrays",
     "from_mvsec",
     "from_structured",
+    "event_file_time_dtype",
     "implausible_time",
+    "is_event_text",
+    "load_event_file",
     "load_npz",
+    "load_txt",
     "npz_time_dtype",
+    "txt_time_dtype",
     "normalised_time",
 ]
 
@@ -515,11 +521,7 @@ def load_npz(path: str | Path, sensor_size: tuple[int, int] | None = None, *,
     When ``sensor_size`` is None, a ``sensor_size`` / ``height`` + ``width`` entry in the file is used
     if present.
     """
-    path = Path(path)
-    if not path.exists():
-        raise EventsError(f"{path}: no such file")
-    if not path.is_file():  # (a folder, or a named pipe, whose read would wait for a writer)
-        raise EventsError(f"{path}: not a regular file")
+    path = _regular_file(path)
     try:
         with open(path, "rb") as fh:
             head = fh.read(4)
@@ -550,6 +552,121 @@ def load_npz(path: str | Path, sensor_size: tuple[int, int] | None = None, *,
                            time_unit=time_unit)
     except EventsError as exc:
         raise EventsError(f"{path}: {exc}") from exc
+
+
+def _regular_file(path) -> Path:
+    """``path`` as a Path, or an :class:`EventsError` where it is missing or no regular file (a folder, or a
+    named pipe, whose read would wait for a writer)."""
+    path = Path(path)
+    if not path.exists():
+        raise EventsError(f"{path}: no such file")
+    if not path.is_file():
+        raise EventsError(f"{path}: not a regular file")
+    return path
+
+
+#: Names of event text files (:func:`load_txt`), compared in lower case.
+TXT_SUFFIXES = (".txt", ".txt.gz")
+_TXT_SCAN_LINES = 1000  # (comment lines read before the first event's, at most, to find the layout)
+
+
+def is_event_text(path) -> bool:
+    """Whether ``path`` is named as an event text file (``.txt`` or ``.txt.gz``)."""
+    return str(path).lower().endswith(TXT_SUFFIXES)
+
+
+def _txt_layout(path: Path) -> tuple[int, tuple[int, int] | None, bool, str | None]:
+    """``(skip, header_size, integer_times, delimiter)`` of an event text file: the lines before its first event
+    (comments and the optional ``width height`` line), the (height, width) that line states, whether the first
+    event's time is written as an integer (no decimal point or exponent), and "," where that event's values are
+    separated by commas (None: whitespace). An :class:`EventsError` naming the file and
+    line where the layout is none of :func:`load_txt`'s."""
+    opener = gzip.open if str(path).lower().endswith(".gz") else open
+    size = None
+    try:
+        with opener(path, "rt", encoding="utf-8", errors="strict") as fh:
+            for k, line in enumerate(fh):
+                if k >= _TXT_SCAN_LINES:
+                    break
+                tokens = line.split("#", 1)[0].replace(",", " ").split()
+                if not tokens:
+                    continue
+                if len(tokens) == 2 and size is None and all(t.isdigit() for t in tokens):
+                    size = (int(tokens[1]), int(tokens[0]))  # (the line reads "width height")
+                    if min(size) < 1:
+                        raise EventsError(f"{path}: line {k + 1}: the sensor size line {line.strip()!r} must give "
+                                          "a positive width and height")
+                    continue
+                if len(tokens) != 4:
+                    raise EventsError(f"{path}: line {k + 1}: expected an event 't x y p' (4 values), got "
+                                      f"{len(tokens)}: {line.strip()[:80]!r}")
+                return k, size, not any(c in tokens[0] for c in ".eEnN"), "," if "," in line.split("#", 1)[0] else None
+    except EventsError:
+        raise
+    except (OSError, EOFError, UnicodeDecodeError, ValueError) as exc:  # (gzip.BadGzipFile is an OSError)
+        raise EventsError(f"{path}: cannot read as an event text file ({type(exc).__name__}: {exc})") from exc
+    return -1, size, False, None  # no event line
+
+
+def txt_time_dtype(path: str | Path) -> np.dtype:
+    """The dtype :func:`load_txt` reads the file's times in: int64 where its first event's time is written as an
+    integer, else float64 (what decides their default unit, :func:`default_time_unit`). Reads only the lines up
+    to the first event."""
+    path = _regular_file(path)
+    return np.dtype(np.int64 if _txt_layout(path)[2] else np.float64)
+
+
+def load_txt(path: str | Path, sensor_size: tuple[int, int] | None = None, *,
+             time_unit: str | None = None) -> Events:
+    """Events from a text file of one event per line, ``t x y p`` (the layout of the Event Camera Dataset's
+    ``events.txt``, Mueggler et al. 2017, which ESIM and rpg_e2vid also write).
+
+    Values are separated by whitespace or commas; text after ``#`` is a comment. An optional line of two
+    integers before the first event is the sensor's ``width height`` (rpg_e2vid's header), used when
+    ``sensor_size`` is None. Times written as integers (the first event's has no decimal point or exponent)
+    are read exactly as int64 and taken as microseconds, others as float64 seconds, unless ``time_unit``
+    says otherwise (the rule of :func:`load_npz`); polarity as {0, 1} or {-1, +1}. A name ending ``.gz`` is
+    read through gzip. A file with no event line gives no events.
+    """
+    path = _regular_file(path)
+    skip, header_size, integer_times, delimiter = _txt_layout(path)
+    if sensor_size is None:
+        sensor_size = header_size
+    if skip < 0:
+        empty = np.zeros(0)
+        return from_arrays(empty, empty, empty, empty, sensor_size, time_unit=time_unit)
+    dtype = np.dtype([("t", np.int64 if integer_times else np.float64), ("x", np.float64), ("y", np.float64),
+                      ("p", np.float64)])
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # (numpy's "input contained no data")
+            rows = np.loadtxt(path, dtype=dtype, comments="#", delimiter=delimiter, skiprows=skip, ndmin=1,
+                              encoding="utf-8")
+    except ValueError as exc:
+        hint = (" (times were read as integers, as the first event's is written: write every time alike)"
+                if integer_times and "int64" in str(exc) else "")
+        text = str(exc).split("; use `usecols`")[0].rstrip(".")  # (numpy's hint is for its own callers)
+        raise EventsError(f"{path}: not events 't x y p' (numpy: {text}){hint}") from exc
+    except (OSError, EOFError, UnicodeDecodeError) as exc:
+        raise EventsError(f"{path}: cannot read as an event text file ({type(exc).__name__}: {exc})") from exc
+    try:
+        return from_arrays(rows["x"], rows["y"], rows["t"], rows["p"], sensor_size, time_unit=time_unit)
+    except EventsError as exc:
+        raise EventsError(f"{path}: {exc}") from exc
+
+
+def load_event_file(path: str | Path, sensor_size: tuple[int, int] | None = None, *,
+                    time_unit: str | None = None) -> Events:
+    """Events from an event file by its name: :func:`load_txt` for ``.txt`` / ``.txt.gz``, else
+    :func:`load_npz`."""
+    reader = load_txt if is_event_text(path) else load_npz
+    return reader(path, sensor_size, time_unit=time_unit)
+
+
+def event_file_time_dtype(path: str | Path) -> np.dtype:
+    """The dtype of an event file's times as its reader takes them (:func:`txt_time_dtype`,
+    :func:`npz_time_dtype`), which sets their default unit."""
+    return txt_time_dtype(path) if is_event_text(path) else npz_time_dtype(path)
 
 
 #: float times narrower than float64 more than this far apart (s) at their largest value are refused, more than

@@ -6,9 +6,11 @@ entry. Errors from bad input print one line ``cmax: error: ...`` and exit with s
 ``cmax solve EVENTS --out RESULT.h5`` solves per-patch flow on every window of EVENTS:
 
 * an MVSEC ``*_data.hdf5``: windows from grayscale frame i to i + dt (``--dt``), ``--camera``;
-* an ``.npz`` with arrays t, x, y, p: consecutive windows of ``--window-ms`` (default 30) or of
-  ``--window-events`` events. Its sensor size comes from ``--sensor-size``, the file, or else the
-  largest coordinates (reported); its integer t is microseconds, floating-point t seconds, unless
+* an event file, an ``.npz`` with arrays t, x, y, p or a text file of lines ``t x y p`` (``.txt``,
+  ``.txt.gz``: the Event Camera Dataset's ``events.txt``; :func:`cmax.events.load_txt`): consecutive
+  windows of ``--window-ms`` (default 30) or of ``--window-events`` events. Its sensor size comes from
+  ``--sensor-size``, the file, or else the largest coordinates (reported); its integer t is microseconds,
+  floating-point t seconds, unless
   ``--time-unit s|ms|us|ns`` says otherwise (times that would lie centuries past now are refused).
 
 ``--method rotation|egomotion|stereo-egomotion --calib DIR_or_YAML`` solves egomotion instead
@@ -70,7 +72,14 @@ from cmax import interrupts
 from cmax.atomic import DISK_FULL
 from cmax.driver import DriverError, InMemorySource, parts_dir_for, run_windows, windows_by_count, windows_by_time
 from cmax.egomotion import RIGID_INITS
-from cmax.events import TIME_UNITS, EventsError, default_time_unit, load_npz, npz_time_dtype
+from cmax.events import (
+    TIME_UNITS,
+    EventsError,
+    default_time_unit,
+    event_file_time_dtype,
+    is_event_text,
+    load_event_file,
+)
 from cmax.mvsec import MvsecData, MvsecFormatError
 from cmax.patch_flow import PatchFlowConfig, solve_patch_flow
 from cmax.result_file import (
@@ -100,7 +109,8 @@ class CliError(ValueError):
 # -- solve ----------------------------------------------------------------------------------------------
 
 def _add_solve(p: argparse.ArgumentParser) -> None:
-    p.add_argument("events", metavar="EVENTS", help="MVSEC *_data.hdf5, or .npz with arrays t, x, y, p")
+    p.add_argument("events", metavar="EVENTS", help="MVSEC *_data.hdf5, an .npz with arrays t, x, y, p, or a text file "
+                   "(.txt, .txt.gz) of lines 't x y p' (the Event Camera Dataset's events.txt)")
     p.add_argument("--out", required=True, metavar="RESULT.h5", help="result file (HDF5) to write")
     p.add_argument("--dt", type=int, choices=(1, 4), default=None,
                    help="MVSEC: window from grayscale frame i to i+dt (default 1)")
@@ -109,10 +119,10 @@ def _add_solve(p: argparse.ArgumentParser) -> None:
     p.add_argument("--camera", choices=("left", "right"), default=None, help="MVSEC camera (default left)")
     group = p.add_mutually_exclusive_group()
     group.add_argument("--window-ms", type=float, default=None, metavar="MS",
-                       help=".npz: window length in milliseconds (default 30)")
+                       help="event file (.npz, .txt): window length in milliseconds (default 30)")
     group.add_argument("--window-events", type=int, default=None, metavar="N",
                        help="windows of N events instead (either input: instead of the frame windows of an MVSEC "
-                            "file or the --window-ms windows of an .npz)")
+                            "file or the --window-ms windows of an event file)")
     p.add_argument("--jobs", type=int, default=1, metavar="J", help="worker processes (default 1)")
     p.add_argument("--resume", action="store_true",
                    help="continue an interrupted run / reuse finished windows")
@@ -123,11 +133,13 @@ def _add_solve(p: argparse.ArgumentParser) -> None:
                    help="solve a window holding fewer than N events on the N events centred on it "
                         "(the flow in px/s is then estimated over that longer time); default 0: off")
     p.add_argument("--sensor-size", type=int, nargs=2, default=None, metavar=("H", "W"),
-                   help="sensor height and width: an .npz's (default: the file's sensor_size or height and width, "
-                        "else its largest coordinates, with a note); checked against an MVSEC file's own")
+                   help="sensor height and width: an event file's (default: an .npz's sensor_size or height and width "
+                        "entries, a .txt's 'width height' first line, else its largest coordinates, with a note); "
+                        "checked against an MVSEC file's own")
     p.add_argument("--time-unit", choices=tuple(TIME_UNITS), default=None,
-                   help=".npz: the unit of its t (default: integers microseconds, floating-point values seconds; "
-                        "times that read as centuries past now in that unit are refused, naming the one they fit)")
+                   help="event file (.npz, .txt): the unit of its t (default: integers microseconds, floating-point "
+                        "values seconds; times that read as centuries past now in that unit are refused, naming the "
+                        "one they fit)")
     p.add_argument("--no-progress", action="store_true", help=_NO_PROGRESS_HELP)
     p.add_argument("--figure", default=None, metavar="FIG.png",
                    help="write a before/after figure of warped events for a few windows")
@@ -719,10 +731,10 @@ def _open_input(args):
     suffix = path.suffix.lower()
     if suffix in _MVSEC_SUFFIXES:
         if args.time_unit is not None:
-            raise CliError("--time-unit applies to .npz input (an MVSEC file's times are float seconds)")
+            raise CliError("--time-unit applies to event files (.npz, .txt; an MVSEC file's times are float seconds)")
         if args.window_ms is not None:
             raise CliError("an MVSEC file is split at its grayscale frames (--dt) or into windows of "
-                           "--window-events events; --window-ms applies to .npz input")
+                           "--window-events events; --window-ms applies to event files (.npz, .txt)")
         camera = args.camera or "left"
         data = MvsecData(path, camera, None if args.sensor_size is None else tuple(args.sensor_size)).open()
         if args.window_events is not None:
@@ -746,18 +758,20 @@ def _open_input(args):
         attrs = {"input_format": "mvsec", "camera": camera, "windowing": "frames", "dt_frames": dt,
                  "frame_step": step}
         return data, windows, attrs, None
-    if suffix == ".npz":
+    text = is_event_text(path)
+    if suffix == ".npz" or text:
+        kind = "a text file" if text else "an .npz"
         for flag, value in (("--dt", args.dt), ("--camera", args.camera), ("--frame-step", args.frame_step)):
             if value is not None:
-                raise CliError(f"{flag} applies to MVSEC .hdf5 input, not to an .npz")
+                raise CliError(f"{flag} applies to MVSEC .hdf5 input, not to {kind}")
         note = None
-        events = load_npz(path, None if args.sensor_size is None else tuple(args.sensor_size),
-                          time_unit=args.time_unit)
+        events = load_event_file(path, None if args.sensor_size is None else tuple(args.sensor_size),
+                                 time_unit=args.time_unit)
         if events.sensor_size is None:
             if len(events) == 0:
                 raise CliError(f"{path}: no events")
             size = (int(math.ceil(float(events.y.max()) + 0.5)), int(math.ceil(float(events.x.max()) + 0.5)))
-            events = load_npz(path, size, time_unit=args.time_unit)
+            events = load_event_file(path, size, time_unit=args.time_unit)
             note = (f"sensor size {size[0]}x{size[1]} (H x W) inferred from the largest coordinates; "
                     "give --sensor-size to set it")
         if args.window_events is not None:
@@ -769,10 +783,11 @@ def _open_input(args):
             attrs = {"windowing": "time", "window_ms": window_ms}
         # (only a unit other than the one the file's times are read in anyway: a resume of a run that gave none
         # matches one that gives that unit, and the other way round)
-        if args.time_unit is not None and args.time_unit != default_time_unit(npz_time_dtype(path)):
+        if args.time_unit is not None and args.time_unit != default_time_unit(event_file_time_dtype(path)):
             attrs["time_unit"] = args.time_unit
-        return InMemorySource(events), windows, {"input_format": "npz", **attrs}, note
-    raise CliError(f"EVENTS must be an MVSEC *_data.hdf5 (.hdf5, .h5) or an .npz with t, x, y, p; "
+        return InMemorySource(events), windows, {"input_format": "txt" if text else "npz", **attrs}, note
+    raise CliError(f"EVENTS must be an MVSEC *_data.hdf5 (.hdf5, .h5), an .npz with t, x, y, p, or a text file "
+                   f"(.txt, .txt.gz) of lines 't x y p'; "
                    f"got {str(path)!r}")
 
 
@@ -1660,12 +1675,12 @@ def _run_trajectory(args) -> int:
 
 def _add_info(p: argparse.ArgumentParser) -> None:
     p.add_argument("paths", nargs="+", metavar="PATH",
-                   help="event file (.npz), MVSEC data or ground-truth file, result file, checkpoint (.pt), "
-                        "calibration folder or camchain yaml, evaluation folder, training run folder")
+                   help="event file (.npz, .txt, .txt.gz), MVSEC data or ground-truth file, result file, "
+                        "checkpoint (.pt), calibration folder or camchain yaml, evaluation folder, training run folder")
     p.add_argument("--json", action="store_true", help="print one JSON object per path instead")
     p.add_argument("--time-unit", choices=tuple(TIME_UNITS), default=None,
-                   help="the unit of an .npz's t, as cmax solve --time-unit (default: integers microseconds, "
-                        "floating-point values seconds; the other kinds of file keep their own)")
+                   help="the unit of an event file's t (.npz, .txt), as cmax solve --time-unit (default: integers "
+                        "microseconds, floating-point values seconds; the other kinds of file keep their own)")
 
 
 def _run_info(args) -> int:

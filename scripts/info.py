@@ -1,13 +1,13 @@
 """``cmax info PATH [PATH ...]``: what a file of this toolkit holds, without opening it in Python.
 
-Recognised: event files (``.npz`` with t, x, y, p), MVSEC data files (``davis/<camera>/events``), MVSEC
-ground-truth files (``davis/left/`` depth, flow, pose), result files (``cmax solve`` / ``predict`` /
-``baseline``; their settings with values), checkpoints (``cmax train``, either network), calibration
-folders (a ``camchain*.yaml``; an IMU noise yaml beside it is named), evaluation folders (``metrics.json``),
-training runs (``checkpoint.pt``), the part files of an unfinished solve / predict (``RESULT.h5.parts``) or
-evaluation (``.evaluate_parts``) and folders of sequences (``*_data.hdf5``). :func:`describe` returns the
-facts as a JSON-able dict, :func:`format_info` as lines for a person. The command goes on past a path it
-cannot describe (said on stderr) and then exits with status 2.
+Recognised: event files (``.npz`` with t, x, y, p; ``.txt`` / ``.txt.gz`` of lines ``t x y p``), MVSEC data
+files (``davis/<camera>/events``), MVSEC ground-truth files (``davis/left/`` depth, flow, pose), result files
+(``cmax solve`` / ``predict`` / ``baseline``; their settings with values), checkpoints (``cmax train``, either
+network), calibration folders (a ``camchain*.yaml``; an IMU noise yaml beside it is named), evaluation folders
+(``metrics.json``), training runs (``checkpoint.pt``), the part files of an unfinished solve / predict
+(``RESULT.h5.parts``) or evaluation (``.evaluate_parts``) and folders of sequences (``*_data.hdf5``).
+:func:`describe` returns the facts as a JSON-able dict, :func:`format_info` as lines for a person. The command
+goes on past a path it cannot describe (said on stderr) and then exits with status 2.
 """
 
 from __future__ import annotations
@@ -47,13 +47,13 @@ def _span(ts) -> dict:
     return {"count": int(ts.size), "first_s": float(ts[0]), "last_s": float(ts[-1])}
 
 
-def _events_npz(path: Path, time_unit: str | None = None) -> dict:
+def _event_file(path: Path, time_unit: str | None = None) -> dict:
     import re
 
-    from cmax.events import EventsError, load_npz
+    from cmax.events import EventsError, is_event_text, load_event_file
 
     try:
-        ev = load_npz(path, time_unit=time_unit)
+        ev = load_event_file(path, time_unit=time_unit)
     except EventsError as exc:  # its hint names cmax solve's option: this command has it too
         text = re.sub(r"cmax solve --time-unit( \w+)?", lambda m: f"cmax info --time-unit{m[1] or ''}, as for cmax "
                       "solve", str(exc))
@@ -61,7 +61,8 @@ def _events_npz(path: Path, time_unit: str | None = None) -> dict:
             raise
         raise EventsError(text) from exc
     n = len(ev)
-    out = {"kind": "events", "events": n, "sensor_size": None if ev.sensor_size is None else list(ev.sensor_size)}
+    out = {"kind": "events", "format": "txt" if is_event_text(path) else "npz", "events": n,
+           "sensor_size": None if ev.sensor_size is None else list(ev.sensor_size)}
     if time_unit is not None:
         out["time_unit"] = time_unit
     if n:
@@ -287,6 +288,8 @@ def describe(path: str | os.PathLike, time_unit: str | None = None) -> dict:
     """The facts of ``path`` (module docstring), with ``path`` and ``kind``. Raises :class:`InfoError` for a
     path of no known kind, and the readers' own errors (naming the file) for a damaged one. ``time_unit``: an
     .npz's unit of t, as ``cmax solve --time-unit`` (None: integers are microseconds, floats seconds)."""
+    from cmax.events import is_event_text
+
     path = Path(path)
     if not path.exists():
         raise InfoError(f"{path}: no such file or folder")
@@ -311,8 +314,8 @@ def describe(path: str | os.PathLike, time_unit: str | None = None) -> dict:
                             "camchain yaml (calibration), part files (an unfinished run) or *_data.hdf5 sequences")
     elif not path.is_file():  # a named pipe or a device: reading it could wait for ever
         raise InfoError(f"{path}: not a regular file or folder")
-    elif path.suffix.lower() == ".npz":
-        facts = _events_npz(path, time_unit)
+    elif path.suffix.lower() == ".npz" or is_event_text(path):
+        facts = _event_file(path, time_unit)
     elif path.suffix.lower() in (".pt", ".pth"):
         facts = _checkpoint(path)
     elif path.suffix.lower() in (".yaml", ".yml"):
@@ -321,7 +324,7 @@ def describe(path: str | os.PathLike, time_unit: str | None = None) -> dict:
         try:
             f = h5py.File(path, "r")
         except OSError as exc:
-            raise InfoError(f"{path}: not an .npz, .pt, .yaml or readable HDF5 file ({exc})") from exc
+            raise InfoError(f"{path}: not an .npz, .txt, .pt, .yaml or readable HDF5 file ({exc})") from exc
         with f:
             if "flow_px_per_s" in f and "status" in f:
                 kind = "result"
@@ -355,7 +358,7 @@ def format_info(facts: dict) -> list[str]:
     kind, path = facts["kind"], facts["path"]
     if kind == "events":
         unit = f", t read as {facts['time_unit']}" if "time_unit" in facts else ""
-        lines = [f"{path}: events (npz{unit})",
+        lines = [f"{path}: events ({facts.get('format', 'npz')}{unit})",
                  f"  {facts['events']:,} events{_seconds(facts)}{_size(facts['sensor_size'])}"]
         if facts["events"]:
             lines.append(f"  {100 * facts['positive_fraction']:.1f} % positive; largest x {facts['max_x']:g}, "

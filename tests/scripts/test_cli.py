@@ -183,9 +183,10 @@ def test_help_says_the_defaults_the_readme_states(capsys, monkeypatch):
     """``solve --sensor-size``: an .npz's size defaults to the file's entry, else its largest coordinates (the
     README's rule); ``tables --format``: the help says what the option is, not only its default."""
     out = _help(capsys, monkeypatch, "solve")
-    assert re.search(r"\n  --sensor-size H W +sensor height and width: an \.npz's \(default: the file's sensor_size "
-                     r"or height and width, else its largest coordinates, with a note\); checked against an MVSEC "
-                     r"file's own\n", out), out
+    flat = " ".join(out.split())
+    assert ("--sensor-size H W sensor height and width: an event file's (default: an .npz's sensor_size or height "
+            "and width entries, a .txt's 'width height' first line, else its largest coordinates, with a note); "
+            "checked against an MVSEC file's own --time-unit") in flat, out
     out = _help(capsys, monkeypatch, "tables")
     assert re.search(r"\n  --format \{markdown,latex\}\s+the tables' format: markdown \(default\) or latex\n", out), out
 
@@ -454,7 +455,7 @@ def _float32_npz(tmp_path):
         (_ns_npz, [], "ns.npz: t: times up to 1.6e+18, read as us (the unit assumed for integers), reach 1.6e+12 s, "
                       "50,701 years after 1970: they are in another unit; as ns they reach 1.6e+09 s (the year "
                       "2021): give the unit (time_unit='ns'; cmax solve --time-unit ns)"),
-        (lambda p: _mvsec(p)[0], ["--time-unit", "us"], "--time-unit applies to .npz input"),
+        (lambda p: _mvsec(p)[0], ["--time-unit", "us"], "--time-unit applies to event files (.npz, .txt"),
         (_microsecond_events, ["--window-events", "1000"], "us_data.hdf5: davis/left/events: times reach 1.5e+15 s, "
                                                            "47,532,132 years after 1970; as us they reach 1.5e+09 s "
                                                            "(the year 2018): MVSEC files hold seconds"),
@@ -482,7 +483,8 @@ def _float32_npz(tmp_path):
          "--warm-start: warm-start chains of L >= 2"),
         # the default method too (7d0e829 moved the check where --method patch never reached it: ignored)
         (lambda p: _npz(p), ["--warm-start", "4"], "--warm-start applies to --method egomotion|stereo-egomotion"),
-        (lambda p: p / "events.txt", [], "EVENTS must be an MVSEC"),
+        (lambda p: p / "events.csv", [], "EVENTS must be an MVSEC"),
+        (lambda p: p / "events.txt", [], "events.txt: no such file"),
         (lambda p: _npz(p), ["--window-ms", "0"], "--window-ms must be a positive number"),
         (lambda p: _npz(p), ["--window-ms", "-5"], "--window-ms must be a positive number"),
         (lambda p: _npz(p), ["--window-ms", "nan"], "--window-ms must be a positive number"),
@@ -499,7 +501,7 @@ def _float32_npz(tmp_path):
         (lambda p: _mvsec(p)[0], ["--sensor-size", "260", "346"], "does not match the file's frames, 48x64"),
         (lambda p: _mvsec(p)[0], ["--camera", "right"], "camera 'right' absent"),
         (_no_frames, ["--sensor-size", "20", "20"], "davis/left/events: rows [0, "),
-        (lambda p: _mvsec(p)[0], ["--window-ms", "10"], "--window-ms applies to .npz input"),
+        (lambda p: _mvsec(p)[0], ["--window-ms", "10"], "--window-ms applies to event files (.npz, .txt)"),
     ],
 )
 def test_bad_input_one_line_status_2(tmp_path, capsys, make, extra, message):

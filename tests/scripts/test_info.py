@@ -170,9 +170,12 @@ def test_paths_it_does_not_know(files, tmp_path, capsys):
     rc, out, err = cli(capsys, tmp_path / "missing.h5", files["gt"])
     assert rc == 2 and "missing.h5: no such file or folder" in err
     assert "MVSEC ground truth" in out  # the other paths are still described
-    (tmp_path / "notes.txt").write_text("hello")
+    (tmp_path / "notes.txt").write_text("hello")  # (a .txt is read as events 't x y p')
     rc, _, err = cli(capsys, tmp_path / "notes.txt")
-    assert rc == 2 and "notes.txt: not an .npz, .pt, .yaml or readable HDF5 file" in err
+    assert rc == 2 and "notes.txt: line 1: expected an event 't x y p' (4 values), got 1: 'hello'" in err
+    (tmp_path / "notes.md").write_text("hello")
+    rc, _, err = cli(capsys, tmp_path / "notes.md")
+    assert rc == 2 and "notes.md: not an .npz, .txt, .pt, .yaml or readable HDF5 file" in err
     with h5py.File(tmp_path / "other.h5", "w") as f:
         f["x"] = [1]
     rc, _, err = cli(capsys, tmp_path / "other.h5")

@@ -1,0 +1,86 @@
+"""``cmax solve`` / ``cmax info`` on event text files ``t x y p`` (the Event Camera Dataset's events.txt)."""
+
+from __future__ import annotations
+
+import gzip
+
+import numpy as np
+
+from cmax.result_file import read_result
+from scripts.cli import main
+from tests.scripts.test_cli import H, W, _moving_events, _npz
+
+
+def _run(capsys, *argv):
+    rc = main(["solve", *map(str, argv), "--no-progress"])
+    captured = capsys.readouterr()
+    return rc, captured.out, captured.err
+
+
+def _txt(tmp_path, header=True, name="events.txt", integer_times=True):
+    """The events of ``test_cli._npz``, as lines 't x y p' (integer microseconds, 0/1 polarity)."""
+    x, y, t, p = _moving_events()
+    t_us = (t * 1e6).astype(np.int64)
+    times = [str(v) for v in t_us] if integer_times else [f"{v * 1e-6:.6f}" for v in t_us]
+    lines = ([f"{W} {H}"] if header else []) + [f"{a} {b} {c} {d}" for a, b, c, d in zip(times, x, y, p, strict=True)]
+    path = tmp_path / name
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def test_solve_a_text_file_as_the_same_npz(tmp_path, capsys):
+    """The same events as a .txt, a .txt.gz and an .npz give the same result (the flows bit for bit); the
+    text file's format is recorded; a resume reuses every window."""
+    npz, txt = _npz(tmp_path), _txt(tmp_path)
+    gz = tmp_path / "events.txt.gz"
+    gz.write_bytes(gzip.compress(txt.read_bytes()))
+    results = {}
+    for name, path in (("npz", npz), ("txt", txt), ("gz", gz)):
+        out = tmp_path / f"{name}.h5"
+        rc, stdout, err = _run(capsys, path, "--out", out, "--window-ms", 30)
+        assert rc == 0, err
+        assert "inferred" not in err  # (the header line gave the sensor size)
+        results[name] = read_result(out)
+    a = results["npz"]
+    for name in ("txt", "gz"):
+        b = results[name]
+        assert b.attrs["input_format"] == "txt" and a.attrs["input_format"] == "npz"
+        assert b.sensor_size == a.sensor_size == (H, W)
+        np.testing.assert_array_equal(b.t0_s, a.t0_s)
+        np.testing.assert_array_equal(b.num_events, a.num_events)
+        np.testing.assert_array_equal(b.flow_px_per_s, a.flow_px_per_s)
+        np.testing.assert_array_equal(b.loss_after, a.loss_after)
+    rc, stdout, err = _run(capsys, txt, "--out", tmp_path / "txt.h5", "--window-ms", 30, "--resume")
+    assert rc == 0 and "(0 solved now, 3 reused)" in stdout, err
+
+
+def test_text_without_header_infers_the_size_and_takes_time_unit(tmp_path, capsys):
+    txt = _txt(tmp_path, header=False, integer_times=False)  # float seconds
+    out = tmp_path / "r.h5"
+    rc, _, err = _run(capsys, txt, "--out", out, "--window-events", 1000, "--time-unit", "s")
+    assert rc == 0, err
+    assert "inferred from the largest coordinates" in err
+    r = read_result(out, load_flow=False)
+    x, y, _, _ = _moving_events()
+    assert r.sensor_size == (y.max() + 1, x.max() + 1) and r.num_events.tolist() == [1000] * 3
+    assert "time_unit" not in r.attrs  # (seconds are how float times are read anyway)
+    rc, _, err = _run(capsys, txt, "--out", tmp_path / "ms.h5", "--window-events", 1000, "--time-unit", "ms")
+    assert rc == 0 and read_result(tmp_path / "ms.h5", load_flow=False).attrs["time_unit"] == "ms", err
+    rc, _, err = _run(capsys, txt, "--out", tmp_path / "bad.h5", "--dt", 4)
+    assert rc == 2 and "--dt applies to MVSEC .hdf5 input, not to a text file" in err
+
+
+def test_bad_text_is_one_line_error(tmp_path, capsys):
+    bad = tmp_path / "bad.txt"
+    bad.write_text("0.1 1 2 1\n0.2 1 2\n")
+    rc, out, err = _run(capsys, bad, "--out", tmp_path / "r.h5")
+    assert rc == 2 and err.count("\n") == 1 and err.startswith(f"cmax: error: {bad}: not events 't x y p'"), err
+    assert not (tmp_path / "r.h5").exists()
+
+
+def test_info_describes_a_text_file(tmp_path, capsys):
+    txt = _txt(tmp_path)
+    assert main(["info", str(txt)]) == 0
+    out = capsys.readouterr().out
+    assert out.splitlines()[0] == f"{txt}: events (txt)"
+    assert "3,000 events" in out and f"{H} x {W} (H x W)" in out
