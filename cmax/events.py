@@ -635,8 +635,9 @@ def load_txt(path: str | Path, sensor_size: tuple[int, int] | None = None, *,
     if skip < 0:
         empty = np.zeros(0)
         return from_arrays(empty, empty, empty, empty, sensor_size, time_unit=time_unit)
-    dtype = np.dtype([("t", np.int64 if integer_times else np.float64), ("x", np.float64), ("y", np.float64),
-                      ("p", np.float64)])
+    # (x, y as float32, the type Events keeps them in; p too: 20 bytes an event rather than 32)
+    dtype = np.dtype([("t", np.int64 if integer_times else np.float64), ("x", np.float32), ("y", np.float32),
+                      ("p", np.float32)])
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)  # (numpy's "input contained no data")
