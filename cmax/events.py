@@ -42,6 +42,7 @@ __all__ = [
     "load_npz",
     "load_txt",
     "npz_time_dtype",
+    "time_windows",
     "txt_time_dtype",
     "normalised_time",
 ]
@@ -135,32 +136,44 @@ class Events:
     def windows_by_time(self, window_s: float) -> list[tuple[float, float]]:
         """Consecutive windows ``[t0, t0 + window_s)`` covering the events from the first one (a real number,
         else a TypeError)."""
-        # (a Python float: an np.float32 length made every bound float32, 128 s apart at 1.5e9 s)
-        window_s = _number(window_s, "window_s")
-        if not (window_s > 0 and np.isfinite(window_s)):
-            raise EventsError(f"window length must be a positive number of seconds, got {window_s}")
+        window_s = _window_length(window_s)
         if len(self) == 0:
             return []
-        start = float(self.t[0])
-        last = float(self.t[-1])
-        # the window bounds t0 + k w must rise by a step the times can hold up to the last (float64 seconds:
-        # about 2.4e-7 s at 2**30 s, a clock since 1990 in seconds)
-        if window_s < 2 * np.spacing(max(abs(start), abs(last))):
-            t = max(abs(start), abs(last))
-            raise EventsError(f"window length {window_s:.6g} s is below the resolution of the events' times "
-                              f"(about {np.spacing(t):.3g} s at t = {t} s)")
-        span = (last - start) / window_s
-        if span >= MAX_WINDOWS:
-            raise EventsError(f"window length {window_s:.6g} s makes {span:.3g} windows of the events' "
-                              f"{last - start:.6g} s (at most {MAX_WINDOWS:,}); use a longer window")
-        count = max(int(np.floor(span)) + 1, 1)
-        # the quotient above is rounded: make the last window [start + (count-1) w, start + count w)
-        # really hold the last event (half open), so no event is dropped and none ends up empty
-        while start + count * window_s <= last:
-            count += 1
-        while count > 1 and start + (count - 1) * window_s > last:
-            count -= 1
-        return [(start + k * window_s, start + (k + 1) * window_s) for k in range(count)]
+        return time_windows(float(self.t[0]), float(self.t[-1]), window_s)
+
+
+def _window_length(window_s) -> float:
+    # (a Python float: an np.float32 length made every bound float32, 128 s apart at 1.5e9 s)
+    window_s = _number(window_s, "window_s")
+    if not (window_s > 0 and np.isfinite(window_s)):
+        raise EventsError(f"window length must be a positive number of seconds, got {window_s}")
+    return window_s
+
+
+def time_windows(start: float, last: float, window_s: float) -> list[tuple[float, float]]:
+    """Consecutive windows ``[start + k window_s, start + (k + 1) window_s)`` covering ``[start, last]``, none of
+    them empty of that span (:meth:`Events.windows_by_time` of events from ``start`` to ``last``; also for
+    readers that know a file's first and last time without holding its events)."""
+    window_s = _window_length(window_s)
+    start, last = float(start), float(last)
+    # the window bounds t0 + k w must rise by a step the times can hold up to the last (float64 seconds:
+    # about 2.4e-7 s at 2**30 s, a clock since 1990 in seconds)
+    if window_s < 2 * np.spacing(max(abs(start), abs(last))):
+        t = max(abs(start), abs(last))
+        raise EventsError(f"window length {window_s:.6g} s is below the resolution of the events' times "
+                          f"(about {np.spacing(t):.3g} s at t = {t} s)")
+    span = (last - start) / window_s
+    if span >= MAX_WINDOWS:
+        raise EventsError(f"window length {window_s:.6g} s makes {span:.3g} windows of the events' "
+                          f"{last - start:.6g} s (at most {MAX_WINDOWS:,}); use a longer window")
+    count = max(int(np.floor(span)) + 1, 1)
+    # the quotient above is rounded: make the last window [start + (count-1) w, start + count w)
+    # really hold the last event (half open), so no event is dropped and none ends up empty
+    while start + count * window_s <= last:
+        count += 1
+    while count > 1 and start + (count - 1) * window_s > last:
+        count -= 1
+    return [(start + k * window_s, start + (k + 1) * window_s) for k in range(count)]
 
 
 def _number(value, name: str, integer: bool = False) -> float | int:

@@ -66,6 +66,7 @@ import warnings
 from functools import partial
 from pathlib import Path
 
+import h5py
 import numpy as np
 
 from cmax import interrupts
@@ -729,6 +730,8 @@ def _open_input(args):
     """(source, windows, input attrs, note) for the EVENTS argument."""
     path = Path(args.events)
     suffix = path.suffix.lower()
+    if suffix in _MVSEC_SUFFIXES and _is_dsec(path):
+        return _open_dsec(args, path)
     if suffix in _MVSEC_SUFFIXES:
         if args.time_unit is not None:
             raise CliError("--time-unit applies to event files (.npz, .txt; an MVSEC file's times are float seconds)")
@@ -789,6 +792,43 @@ def _open_input(args):
     raise CliError(f"EVENTS must be an MVSEC *_data.hdf5 (.hdf5, .h5), an .npz with t, x, y, p, or a text file "
                    f"(.txt, .txt.gz) of lines 't x y p'; "
                    f"got {str(path)!r}")
+
+
+def _is_dsec(path: Path) -> bool:
+    """Whether ``path`` opens as HDF5 with DSEC's event layout (anything else, unreadable files included, goes
+    to the MVSEC reader, whose errors name what is missing)."""
+    from cmax.dsec import is_dsec_events
+
+    try:
+        with h5py.File(path, "r") as f:
+            return is_dsec_events(f)
+    except (OSError, ValueError):
+        return False
+
+
+def _open_dsec(args, path: Path):
+    """(source, windows, input attrs, note) for a DSEC ``events.h5`` (:mod:`cmax.dsec`)."""
+    from cmax.dsec import DSEC_SENSOR_SIZE, DsecEvents
+
+    for flag, value in (("--dt", args.dt), ("--camera", args.camera), ("--frame-step", args.frame_step),
+                        ("--time-unit", args.time_unit)):
+        if value is not None:
+            what = "DSEC's times are microseconds" if flag == "--time-unit" else "a DSEC file has no frame windows"
+            raise CliError(f"{flag} does not apply to a DSEC event file ({what})")
+    size = None if args.sensor_size is None else tuple(args.sensor_size)
+    source = DsecEvents(path, size).open()
+    note = None
+    if size is None:
+        note = (f"sensor size {DSEC_SENSOR_SIZE[0]}x{DSEC_SENSOR_SIZE[1]} (H x W), DSEC's (the file holds none); "
+                "give --sensor-size for another")
+    if args.window_events is not None:
+        windows = source.windows_by_count(args.window_events)
+        attrs = {"windowing": "events", "window_events": int(args.window_events)}
+    else:
+        window_ms = 30.0 if args.window_ms is None else float(args.window_ms)
+        windows = source.windows_by_time(window_ms * 1e-3)
+        attrs = {"windowing": "time", "window_ms": window_ms}
+    return source, windows, {"input_format": "dsec", **attrs}, note
 
 
 def _frame_windows(data: MvsecData, path, camera: str, dt: int, step: int = 1) -> list:

@@ -71,6 +71,20 @@ def _event_file(path: Path, time_unit: str | None = None) -> dict:
     return out
 
 
+def _dsec_events(path: Path) -> dict:
+    """A DSEC ``events.h5`` (:class:`cmax.dsec.DsecEvents`): events, time span on the images' clock, ``t_offset``;
+    its errors (a compression filter h5py lacks here, say) name the file."""
+    from cmax.dsec import DSEC_SENSOR_SIZE, DsecEvents
+
+    with DsecEvents(path) as ev:
+        n = ev.num_events
+        out = {"kind": "dsec_events", "events": n, "sensor_size": list(DSEC_SENSOR_SIZE),
+               "t_offset_us": ev.t_offset_us}
+        if n:
+            out.update(first_s=ev.time_s(0), last_s=ev.time_s(n - 1))
+    return out
+
+
 def _shaped(path: Path, ds: h5py.Dataset, ndim: int, layout: str) -> h5py.Dataset:
     """``ds`` where it has ``ndim`` dimensions, else an :class:`InfoError` naming the file, the key and its
     shape (a damaged or foreign file: not an IndexError)."""
@@ -288,6 +302,7 @@ def describe(path: str | os.PathLike, time_unit: str | None = None) -> dict:
     """The facts of ``path`` (module docstring), with ``path`` and ``kind``. Raises :class:`InfoError` for a
     path of no known kind, and the readers' own errors (naming the file) for a damaged one. ``time_unit``: an
     .npz's unit of t, as ``cmax solve --time-unit`` (None: integers are microseconds, floats seconds)."""
+    from cmax.dsec import is_dsec_events
     from cmax.events import is_event_text
 
     path = Path(path)
@@ -334,12 +349,16 @@ def describe(path: str | os.PathLike, time_unit: str | None = None) -> dict:
             elif isinstance(f.get("davis/left"), h5py.Group):
                 facts = _mvsec_gt(path, f)
                 kind = None
+            elif is_dsec_events(f):
+                kind = "dsec"
             else:
                 raise InfoError(f"{path}: an HDF5 file that is no result file (flow_px_per_s, status), MVSEC "
-                                f"data (davis/<camera>/events) or ground truth (davis/left/...); top-level keys "
-                                f"{sorted(f.keys())}")
+                                f"data (davis/<camera>/events), ground truth (davis/left/...) or DSEC events "
+                                f"(events/x, y, t, p); top-level keys {sorted(f.keys())}")
         if kind == "result":
             facts = _result(path)
+        elif kind == "dsec":
+            facts = _dsec_events(path)
     return {"path": str(path), **facts}
 
 
@@ -364,6 +383,10 @@ def format_info(facts: dict) -> list[str]:
             lines.append(f"  {100 * facts['positive_fraction']:.1f} % positive; largest x {facts['max_x']:g}, "
                          f"y {facts['max_y']:g}")
         return lines
+    if kind == "dsec_events":
+        return [f"{path}: DSEC event file", f"  {facts['events']:,} events{_seconds(facts)} (t_offset "
+                f"{facts['t_offset_us']} us), sensor {facts['sensor_size'][0]} x {facts['sensor_size'][1]} (H x W, "
+                "DSEC's: the file holds none)"]
     if kind == "mvsec_data":
         lines = [f"{path}: MVSEC data file"]
         for cam, e in facts["cameras"].items():

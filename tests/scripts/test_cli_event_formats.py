@@ -1,9 +1,11 @@
-"""``cmax solve`` / ``cmax info`` on event text files ``t x y p`` (the Event Camera Dataset's events.txt)."""
+"""``cmax solve`` / ``cmax info`` on event text files (``t x y p``: the Event Camera Dataset's events.txt) and
+DSEC event files."""
 
 from __future__ import annotations
 
 import gzip
 
+import h5py
 import numpy as np
 
 from cmax.result_file import read_result
@@ -84,3 +86,50 @@ def test_info_describes_a_text_file(tmp_path, capsys):
     out = capsys.readouterr().out
     assert out.splitlines()[0] == f"{txt}: events (txt)"
     assert "3,000 events" in out and f"{H} x {W} (H x W)" in out
+
+
+def _dsec(tmp_path, name="events.h5", offset_us=1_600_000_000_000_000):
+    """The events of ``test_cli._npz`` in DSEC's layout (microseconds after ``t_offset``)."""
+    x, y, t, p = _moving_events()
+    t_us = (t * 1e6).astype(np.int64)
+    path = tmp_path / name
+    with h5py.File(path, "w") as f:
+        for k, v in (("x", x.astype(np.uint16)), ("y", y.astype(np.uint16)),
+                     ("t", (t_us - t_us[0]).astype(np.uint32)), ("p", p.astype(np.uint8))):
+            f.create_dataset(f"events/{k}", data=v, compression="gzip")
+        f["t_offset"] = np.int64(offset_us + t_us[0])
+    return path
+
+
+def test_solve_a_dsec_file_as_the_same_npz(tmp_path, capsys):
+    """A DSEC events.h5 solves as the same events in an .npz on the same clock (bit for bit), on two jobs too
+    (the reader pickles); windows by count as well; cmax info describes it."""
+    x, y, t, p = _moving_events()
+    npz = tmp_path / "same.npz"
+    np.savez(npz, t=(t * 1e6).astype(np.int64) + 1_600_000_000_000_000, x=x, y=y, p=p, sensor_size=np.array([H, W]))
+    h5 = _dsec(tmp_path)
+    for extra in (["--window-ms", "30"], ["--window-events", "1000"]):
+        rc, _, err = _run(capsys, npz, "--out", tmp_path / "a.h5", "--overwrite", *extra)
+        assert rc == 0, err
+        rc, stdout, err = _run(capsys, h5, "--out", tmp_path / "b.h5", "--overwrite", "--sensor-size", H, W,
+                               "--jobs", 2, *extra)
+        assert rc == 0, err
+        a, b = read_result(tmp_path / "a.h5"), read_result(tmp_path / "b.h5")
+        assert b.attrs["input_format"] == "dsec" and len(b) == 3
+        np.testing.assert_array_equal(b.t0_s, a.t0_s)
+        np.testing.assert_array_equal(b.t1_s, a.t1_s)
+        np.testing.assert_array_equal(b.num_events, a.num_events)
+        np.testing.assert_array_equal(b.flow_px_per_s, a.flow_px_per_s)
+    rc, stdout, err = _run(capsys, h5, "--out", tmp_path / "b.h5", "--sensor-size", H, W, "--window-events",
+                           1000, "--resume")
+    assert rc == 0 and "(0 solved now, 3 reused)" in stdout, err
+    # DSEC's own sensor size by default, said so
+    rc, _, err = _run(capsys, h5, "--out", tmp_path / "c.h5")
+    assert rc == 0 and "sensor size 480x640 (H x W), DSEC's" in err, err
+    assert read_result(tmp_path / "c.h5", load_flow=False).sensor_size == (480, 640)
+    for flag, value in (("--dt", "4"), ("--time-unit", "us")):
+        rc, _, err = _run(capsys, h5, "--out", tmp_path / "d.h5", flag, value)
+        assert rc == 2 and f"{flag} does not apply to a DSEC event file" in err, err
+    assert main(["info", str(h5)]) == 0
+    out = capsys.readouterr().out
+    assert out.splitlines()[0] == f"{h5}: DSEC event file" and "3,000 events" in out

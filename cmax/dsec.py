@@ -1,0 +1,252 @@
+"""DSEC event files (Gehrig et al., RA-L 2021): a lazy reader for ``cmax solve`` and ``cmax info``.
+
+The layout (dsec.ifi.uzh.ch, "Data Format"): one HDF5 file per sequence and camera, ``events.h5``, with
+
+* ``events/x``, ``events/y``: pixel column and row (uint16; the sensor is 480 x 640, not stored in the file);
+* ``events/t``: time in microseconds, relative to ``t_offset``;
+* ``events/p``: polarity 0 / 1;
+* ``t_offset``: microseconds to add to ``t`` to put the events on the images' clock (0 where absent);
+* ``ms_to_idx``: the first event index at each millisecond (not needed here, so not read).
+
+DSEC compresses the arrays with Blosc/ZSTD, an HDF5 filter h5py does not have by itself: the
+``hdf5plugin`` package registers it on import, which :class:`DsecEvents` does where it is installed (a file
+the filter is missing for is refused with that advice). Instances pickle as (path, sensor_size) and reopen
+the file in the receiving process, as :class:`cmax.mvsec.MvsecData` does, so ``--jobs`` copies no events.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from .events import Events, EventsError, _sensor_size, from_arrays, time_windows
+
+__all__ = ["DSEC_SENSOR_SIZE", "DsecEvents", "DsecFormatError", "is_dsec_events"]
+
+#: (H, W) of DSEC's event cameras (Prophesee Gen3.1, VGA).
+DSEC_SENSOR_SIZE = (480, 640)
+_KEYS = ("x", "y", "t", "p")
+_CHUNK = 1 << 23  # events read at once by the passes over a whole file (8M: 64 MB of float64 times)
+
+
+class DsecFormatError(EventsError):
+    """A DSEC event file that cannot be used as given; the message names the file and the key."""
+
+
+def _register_filters() -> bool:
+    """Import ``hdf5plugin`` where installed (it registers Blosc/ZSTD with HDF5); whether it was."""
+    try:
+        import hdf5plugin  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def is_dsec_events(f: h5py.File) -> bool:
+    """Whether an open HDF5 file has DSEC's event layout (a group ``events`` with datasets x, y, t, p)."""
+    group = f.get("events")
+    return isinstance(group, h5py.Group) and all(isinstance(group.get(k), h5py.Dataset) for k in _KEYS)
+
+
+class DsecEvents:
+    """Lazy reader of a DSEC ``events.h5`` (module docstring): an event source for :mod:`cmax.driver`.
+
+    Args:
+        path: the file.
+        sensor_size: (H, W); default :data:`DSEC_SENSOR_SIZE` (the file does not store one); checked against
+            the coordinates of every window read.
+
+    Raises:
+        DsecFormatError: missing or unreadable file, a missing key, arrays of different lengths or of no
+            numeric type, times that are not integers (the format's microseconds), a compression filter
+            h5py lacks here; raised when the file is opened.
+    """
+
+    def __init__(self, path: str | os.PathLike, sensor_size: tuple[int, int] | None = None) -> None:
+        self.path = Path(path)
+        self._requested_size = _sensor_size(sensor_size)
+        self.sensor_size = self._requested_size or DSEC_SENSOR_SIZE
+        self._file: h5py.File | None = None
+        self._n = 0
+        self._offset_us = 0
+
+    # -- opening, closing, pickling -------------------------------------------------------------------
+
+    def open(self) -> DsecEvents:
+        """Open and check the file (done on first use). Returns self."""
+        if self._file is not None:
+            return self
+        if not self.path.is_file():
+            raise DsecFormatError(f"{self.path}: {'no such file' if not self.path.exists() else 'not a regular file'}")
+        _register_filters()
+        try:
+            f = h5py.File(self.path, "r")
+        except OSError as exc:
+            raise DsecFormatError(f"{self.path}: cannot open as HDF5 (not an HDF5 file, or truncated): {exc}") from exc
+        try:
+            self._check(f)
+        except BaseException:
+            f.close()
+            raise
+        self._file = f
+        return self
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+    def __enter__(self) -> DsecEvents:
+        return self.open()
+
+    def __exit__(self, *exc_info) -> None:
+        self.close()
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:  # interpreter shutdown
+            pass
+
+    def __getstate__(self) -> dict:
+        return {"path": str(self.path), "sensor_size": self._requested_size}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["path"], state["sensor_size"])
+
+    def __repr__(self) -> str:
+        return f"DsecEvents({str(self.path)!r})"
+
+    def _check(self, f: h5py.File) -> None:
+        if not is_dsec_events(f):
+            group = f.get("events")
+            has = sorted(group.keys()) if isinstance(group, h5py.Group) else sorted(f.keys())
+            raise DsecFormatError(f"{self.path}: not a DSEC event file (needs datasets events/x, events/y, "
+                                  f"events/t, events/p; {'events has' if isinstance(group, h5py.Group) else 'has'} "
+                                  f"{has})")
+        lengths = {}
+        for k in _KEYS:
+            ds = f["events"][k]
+            if ds.ndim != 1:
+                raise DsecFormatError(f"{self.path}: events/{k}: must be 1-D, got shape {ds.shape}")
+            if ds.dtype.kind not in ("iu" if k == "t" else "iuf"):
+                raise DsecFormatError(f"{self.path}: events/{k}: must be "
+                                      f"{'integer microseconds' if k == 't' else 'numeric'}, got {ds.dtype}")
+            lengths[k] = ds.shape[0]
+        if len(set(lengths.values())) != 1:
+            raise DsecFormatError(f"{self.path}: events/x, y, t, p have different lengths {lengths}")
+        self._n = lengths["t"]
+        offset = f.get("t_offset")
+        if offset is not None:
+            value = np.asarray(offset[()]) if isinstance(offset, h5py.Dataset) else None
+            if value is None or value.size != 1 or value.dtype.kind not in "iu":
+                raise DsecFormatError(f"{self.path}: t_offset: must be one integer (microseconds), got "
+                                      f"{getattr(value, 'dtype', type(offset).__name__)} of shape "
+                                      f"{getattr(value, 'shape', '?')}")
+            self._offset_us = int(value.ravel()[0])
+        if self._n:  # (the first read: where a compression filter is missing, it fails here, once)
+            self._read_raw("t", 0, 1, f)
+
+    def _read_raw(self, key: str, i0: int, i1: int, f: h5py.File | None = None) -> np.ndarray:
+        f = f if f is not None else self.open()._file
+        try:
+            return f["events"][key][i0:i1]
+        except OSError as exc:
+            text = str(exc)
+            if "filter" in text.lower() or "plugin" in text.lower():
+                hint = (" (DSEC's files are compressed with Blosc/ZSTD: `pip install hdf5plugin` lets h5py read "
+                        "them)" if not _register_filters() else "")
+                raise DsecFormatError(f"{self.path}: events/{key}: compressed with a filter h5py cannot read "
+                                      f"here{hint}: {text}") from exc
+            raise DsecFormatError(f"{self.path}: events/{key}: cannot read (truncated or corrupt file): "
+                                  f"{text}") from exc
+
+    # -- the event source ---------------------------------------------------------------------------------
+
+    @property
+    def num_events(self) -> int:
+        self.open()
+        return self._n
+
+    @property
+    def t_offset_us(self) -> int:
+        """The file's ``t_offset`` (0 where it has none)."""
+        self.open()
+        return self._offset_us
+
+    def time_s(self, i: int) -> float:
+        """The time of event ``i`` in seconds on the images' clock."""
+        return float(self.seconds(self._read_raw("t", int(i), int(i) + 1))[0])
+
+    def seconds(self, t_us: np.ndarray) -> np.ndarray:
+        """The file's times ``t`` (microseconds before ``t_offset``) as float64 seconds on the images' clock."""
+        return (np.asarray(t_us).astype(np.int64) + self._offset_us) * 1e-6
+
+    def events(self, i0: int, i1: int) -> Events:
+        """Events ``i0:i1`` (clipped to the file) as :class:`cmax.events.Events` on :attr:`sensor_size`;
+        invalid rows are an :class:`EventsError` naming the file and the range."""
+        n = self.num_events
+        i0 = min(max(int(i0), 0), n)
+        i1 = min(max(int(i1), i0), n)
+        x, y, t, p = (self._read_raw(k, i0, i1) for k in _KEYS)
+        try:
+            return from_arrays(x, y, self.seconds(t), p, self.sensor_size, time_unit="s")
+        except EventsError as exc:
+            hint = (f" (the sensor is taken to be DSEC's, {self.sensor_size[0]} x {self.sensor_size[1]}: give the "
+                    "file's size, cmax solve --sensor-size H W)" if self._requested_size is None
+                    and "sensor" in str(exc) else "")
+            raise DsecFormatError(f"{self.path}: events rows [{i0}, {i1}): {exc}{hint}") from exc
+
+    def _times(self):
+        """``(start_index, seconds)`` of the file's times, a chunk at a time, each checked to be in order
+        (with the chunk before)."""
+        last = None
+        for i0 in range(0, self.num_events, _CHUNK):
+            t = self._read_raw("t", i0, min(i0 + _CHUNK, self._n)).astype(np.int64)
+            steps = np.diff(t) if last is None else np.diff(np.concatenate([[last], t]))
+            if steps.size and steps.min() < 0:
+                k = int(np.argmax(steps < 0)) + (i0 if last is None else i0 - 1)
+                raise DsecFormatError(f"{self.path}: events/t: not sorted (event {k + 1} is earlier than "
+                                      f"event {k})")
+            last = t[-1]
+            yield i0, self.seconds(t)
+
+    def windows_by_time(self, window_s: float) -> list[tuple[float, float, int, int]]:
+        """Consecutive windows ``[t_first + k w, t_first + (k + 1) w)`` (``w = window_s``, the spans of
+        :func:`cmax.events.time_windows`) with their event index ranges, as ``(t0_s, t1_s, e0, e1)``: one pass
+        over the file's times, which also checks their order."""
+        n = self.num_events
+        if n == 0:
+            return []
+        spans = time_windows(self.time_s(0), self.time_s(n - 1), window_s)
+        bounds = np.array([s for s, _ in spans] + [spans[-1][1]])
+        index = np.zeros(bounds.shape[0], np.int64)
+        for _, t in self._times():  # (searchsorted over the whole file, a chunk at a time)
+            index += np.searchsorted(t, bounds, side="left")
+        return [(float(a), float(b), int(index[k]), int(index[k + 1])) for k, (a, b) in enumerate(spans)]
+
+    def windows_by_count(self, count: int) -> list[tuple[float, float, int, int]]:
+        """Consecutive windows of ``count`` events (the last may be shorter), as ``(t0_s, t1_s, e0, e1)`` with
+        the times of each window's first and last event (:func:`cmax.driver.windows_by_count`'s spans)."""
+        count = int(count)
+        if count < 1:
+            raise DsecFormatError(f"events per window must be >= 1, got {count}")
+        out = []
+        for i0, t in self._times():
+            for e0 in range(-(-i0 // count) * count, i0 + t.shape[0], count):  # (the windows starting here)
+                e1 = min(e0 + count, self._n)
+                end = self.time_s(e1 - 1) if e1 > i0 + t.shape[0] else t[e1 - 1 - i0]
+                out.append((float(t[e0 - i0]), float(end), e0, e1))
+        return out
+
+    def coordinate_maxima(self) -> tuple[float, float]:
+        """The largest x and y of the file's events (a pass over both arrays), for inferring a sensor size."""
+        mx = my = -np.inf
+        for i0 in range(0, self.num_events, _CHUNK):
+            i1 = min(i0 + _CHUNK, self._n)
+            mx = max(mx, float(self._read_raw("x", i0, i1).max()))
+            my = max(my, float(self._read_raw("y", i0, i1).max()))
+        return mx, my

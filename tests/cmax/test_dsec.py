@@ -1,0 +1,126 @@
+"""``cmax.dsec``: DSEC event files (events/x, y, t, p in microseconds, t_offset), read lazily."""
+
+from __future__ import annotations
+
+import pickle
+
+import h5py
+import numpy as np
+import pytest
+
+import cmax.dsec as dsec
+from cmax.driver import windows_by_count, windows_by_time
+from cmax.dsec import DSEC_SENSOR_SIZE, DsecEvents, DsecFormatError
+from cmax.events import from_arrays
+
+OFFSET_US = 1_600_000_000_123_456
+
+
+def _arrays(n=500, seed=0):
+    rng = np.random.default_rng(seed)
+    t = np.sort(rng.integers(0, 200_000, n)).astype(np.uint32)  # 0.2 s, microseconds
+    return (rng.integers(0, 640, n).astype(np.uint16), rng.integers(0, 480, n).astype(np.uint16), t,
+            rng.integers(0, 2, n).astype(np.uint8))
+
+
+def _write(path, x, y, t, p, offset=OFFSET_US, **options):
+    with h5py.File(path, "w") as f:
+        g = f.create_group("events")
+        for k, v in zip("xytp", (x, y, t, p), strict=True):
+            g.create_dataset(k, data=v, **options)
+        if offset is not None:
+            f["t_offset"] = np.int64(offset) if isinstance(offset, int) else offset
+        f["ms_to_idx"] = np.zeros(3, np.uint64)
+    return path
+
+
+def _reference(x, y, t, p, offset=OFFSET_US):
+    return from_arrays(x, y, (t.astype(np.int64) + offset) * 1e-6, p, DSEC_SENSOR_SIZE, time_unit="s")
+
+
+@pytest.mark.parametrize("chunk", [dsec._CHUNK, 7, 64])
+def test_windows_and_events_as_the_same_events_in_memory(tmp_path, monkeypatch, chunk):
+    """Windows by time and by count, and each window's events, equal those of the events held in memory
+    (:mod:`cmax.driver`'s windows), whatever the chunks the passes read the file in."""
+    monkeypatch.setattr(dsec, "_CHUNK", chunk)
+    arrays = _arrays()
+    src = DsecEvents(_write(tmp_path / "events.h5", *arrays, compression="gzip"))
+    ref = _reference(*arrays)
+    assert src.num_events == len(ref) and src.sensor_size == DSEC_SENSOR_SIZE
+    assert src.t_offset_us == OFFSET_US and src.time_s(3) == ref.t[3]
+    for window_s in (0.01, 0.0333, 1.0):
+        want = [(w.t0_s, w.t1_s, w.e0, w.e1) for w in windows_by_time(ref, window_s)]
+        assert src.windows_by_time(window_s) == want
+    for count in (1, 50, 77, 500, 1000):
+        want = [(w.t0_s, w.t1_s, w.e0, w.e1) for w in windows_by_count(ref, count)]
+        assert src.windows_by_count(count) == want
+    for i0, i1 in ((0, 10), (123, 400), (490, 600), (5, 5)):
+        got, exp = src.events(i0, i1), ref.slice_index(i0, min(i1, len(ref)))
+        for k in "xytp":
+            np.testing.assert_array_equal(getattr(got, k), getattr(exp, k))
+    assert src.coordinate_maxima() == (float(arrays[0].max()), float(arrays[1].max()))
+
+
+def test_no_offset_pickles_and_a_sensor_size(tmp_path):
+    x, y, t, p = _arrays()
+    path = _write(tmp_path / "events.h5", x, y, t, p, offset=None)
+    src = DsecEvents(path, sensor_size=(500, 700))
+    np.testing.assert_array_equal(src.events(0, 5).t, t[:5] * 1e-6)
+    clone = pickle.loads(pickle.dumps(src))
+    assert clone.sensor_size == (500, 700) and clone.num_events == len(t)
+    np.testing.assert_array_equal(clone.events(10, 20).x, x[10:20])
+    assert len(DsecEvents(_write(tmp_path / "none.h5", x[:0], y[:0], t[:0], p[:0])).windows_by_time(0.03)) == 0
+
+
+def test_bad_files_name_the_file_and_key(tmp_path):
+    x, y, t, p = _arrays()
+    with pytest.raises(DsecFormatError, match="no such file"):
+        DsecEvents(tmp_path / "missing.h5").open()
+    (tmp_path / "junk.h5").write_bytes(b"not hdf5")
+    with pytest.raises(DsecFormatError, match="cannot open as HDF5"):
+        DsecEvents(tmp_path / "junk.h5").open()
+    with h5py.File(tmp_path / "partial.h5", "w") as f:
+        f["events/x"] = x
+    with pytest.raises(DsecFormatError, match=r"not a DSEC event file .*events has \['x'\]"):
+        DsecEvents(tmp_path / "partial.h5").open()
+    with pytest.raises(DsecFormatError, match="events/t: must be integer microseconds, got float64"):
+        DsecEvents(_write(tmp_path / "float.h5", x, y, t * 1e-6, p)).open()
+    with pytest.raises(DsecFormatError, match="different lengths"):
+        DsecEvents(_write(tmp_path / "len.h5", x, y[:-1], t, p)).open()
+    with pytest.raises(DsecFormatError, match="t_offset: must be one integer"):
+        DsecEvents(_write(tmp_path / "off.h5", x, y, t, p, offset=0.5)).open()
+    shuffled = t.copy()
+    shuffled[300], shuffled[301] = t[301] + 5, t[300]
+    with pytest.raises(DsecFormatError, match=r"events/t: not sorted \(event 301 is earlier than event 300\)"):
+        DsecEvents(_write(tmp_path / "order.h5", x, y, shuffled, p)).windows_by_time(0.03)
+    wide = DsecEvents(_write(tmp_path / "wide.h5", x + 1000, y, t, p))
+    with pytest.raises(DsecFormatError, match="taken to be DSEC's, 480 x 640: give the file's size"):
+        wide.events(0, 10)
+
+
+def test_unsorted_across_a_chunk_boundary(tmp_path, monkeypatch):
+    monkeypatch.setattr(dsec, "_CHUNK", 100)
+    x, y, t, p = _arrays()
+    bad = t.copy()
+    bad[100] = 0  # (the first time of the second chunk, earlier than the last of the first)
+    with pytest.raises(DsecFormatError, match=r"event 100 is earlier than event 99"):
+        DsecEvents(_write(tmp_path / "order.h5", x, y, bad, p)).windows_by_count(10)
+
+
+def test_a_missing_compression_filter_is_said_with_the_advice(tmp_path, monkeypatch):
+    """h5py's error for a dataset whose filter is not registered (DSEC's Blosc without hdf5plugin) becomes one
+    naming the key and the package."""
+    path = _write(tmp_path / "events.h5", *_arrays())
+    src = DsecEvents(path).open()
+
+    class Unreadable:
+        def __getitem__(self, _):
+            raise OSError("Can't read data (can't open directory: /usr/local/hdf5/lib/plugin)")
+
+    class Group(dict):
+        pass
+
+    monkeypatch.setattr(src, "_file", {"events": Group(x=Unreadable())})
+    monkeypatch.setattr(dsec, "_register_filters", lambda: False)
+    with pytest.raises(DsecFormatError, match=r"events/x: compressed with a filter .*pip install hdf5plugin"):
+        src._read_raw("x", 0, 5)
