@@ -1,11 +1,18 @@
-"""MVSEC camera calibration: Kalibr camchain YAML, equidistant distortion, rectification maps and events.
+"""Camera calibration (MVSEC's and Kalibr's): camchain YAML, lens distortion, rectification maps and events.
 
 Conventions (MVSEC.md section 3):
 
 * Pixels: x = column, y = row. Normalised coordinates ``(x - cx) / fx``, ``(y - cy) / fy``.
-* Distortion: Kalibr ``equidistant`` (= OpenCV fisheye), 4 coefficients ``k1..k4``:
-  ``theta = atan(r)``, ``theta_d = theta (1 + k1 theta^2 + k2 theta^4 + k3 theta^6 + k4 theta^8)``,
-  distorted normalised point = ``(theta_d / r) * (xn, yn)``.
+* Distortion (``distortion_model``, Kalibr's names; :data:`DISTORTION_MODELS`), on normalised coordinates:
+
+  - ``equidistant`` (= OpenCV fisheye; MVSEC's), 4 coefficients ``k1..k4``:
+    ``theta = atan(r)``, ``theta_d = theta (1 + k1 theta^2 + k2 theta^4 + k3 theta^6 + k4 theta^8)``,
+    distorted normalised point = ``(theta_d / r) * (xn, yn)``.
+  - ``radtan`` (radial-tangential = OpenCV's plumb-bob / Brown-Conrady model), 4 coefficients
+    ``k1, k2, p1, p2`` (Kalibr) or 5 ``k1, k2, p1, p2, k3`` (OpenCV's order): with ``r^2 = xn^2 + yn^2``
+    and ``a = 1 + k1 r^2 + k2 r^4 + k3 r^6``, ``xd = xn a + 2 p1 xn yn + p2 (r^2 + 2 xn^2)``,
+    ``yd = yn a + p1 (r^2 + 2 yn^2) + 2 p2 xn yn``.
+  - ``none``: no distortion (no coefficients, or all-zero ones).
 * Rectification: a raw pixel maps to the rectified grid by undistorting, rotating by the
   ``rectification_matrix`` R and projecting with the left 3x3 block of the ``projection_matrix`` P.
   The right camera's ``P[0, 3] = -f * b`` gives the stereo baseline b in metres.
@@ -32,6 +39,7 @@ from cmax.events import Events, _number, _whole_size
 __all__ = [
     "CalibrationError",
     "CameraCalibration",
+    "DISTORTION_MODELS",
     "MVSEC_INDOOR_FLYING_LEFT",
     "MVSEC_INDOOR_FLYING_RIGHT",
     "MVSEC_INDOOR_FLYING_STEREO",
@@ -41,6 +49,7 @@ __all__ = [
     "calibration_maps",
     "covering_canvas",
     "distort_equidistant",
+    "distort_radtan",
     "distortion_note",
     "find_camchain",
     "parse_simple_yaml",
@@ -55,6 +64,7 @@ __all__ = [
     "rectify_events",
     "stereo_extrinsics_from_rectification",
     "undistort_equidistant",
+    "undistort_radtan",
     "write_camchain",
     "write_rectification_maps",
 ]
@@ -79,14 +89,46 @@ def _matrix(name: str, value, shape: tuple[int, ...]) -> np.ndarray:
     return arr
 
 
+#: The distortion models :class:`CameraCalibration` takes (Kalibr's ``distortion_model`` names), each with the
+#: coefficient counts it takes (``none``: any count, all zero) and what they are.
+DISTORTION_MODELS = {
+    "equidistant": ((4,), "4 coefficients (k1, k2, k3, k4)"),
+    "radtan": ((4, 5), "4 coefficients (k1, k2, p1, p2; Kalibr) or 5 (k1, k2, p1, p2, k3; OpenCV)"),
+    "none": (None, "no coefficients (or all-zero ones)"),
+}
+
+
+def _model_coeffs(model: str, value, name: str) -> np.ndarray:
+    """The (n,) float64 coefficients ``value`` of ``model`` (read-only), a CalibrationError naming ``name``, the
+    model and the count where they are not the model's."""
+    try:
+        arr = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise CalibrationError(f"{name}: expected a list of numbers ({exc})") from exc
+    if arr.ndim != 1:
+        raise CalibrationError(f"{name}: expected a flat list of coefficients, got shape {arr.shape}")
+    counts, what = DISTORTION_MODELS[model]
+    if counts is None:
+        if np.any(arr != 0):
+            raise CalibrationError(f"{name}: the {model!r} distortion model takes {what}, got {arr.size} "
+                                   "with nonzero ones")
+    elif arr.size not in counts:
+        raise CalibrationError(f"{name}: the {model!r} distortion model takes {what}, got {arr.size}")
+    if not np.all(np.isfinite(arr)):
+        raise CalibrationError(f"{name}: holds NaN/inf")
+    arr.setflags(write=False)
+    return arr
+
+
 @dataclass(frozen=True, eq=False)
 class CameraCalibration:
     """One camera of a Kalibr camchain.
 
     Attributes:
         intrinsics: (fx, fy, cx, cy) in pixels.
-        distortion_model: "equidistant" (the only model supported).
-        distortion_coeffs: (4,) k1..k4.
+        distortion_model: "equidistant", "radtan" or "none" (:data:`DISTORTION_MODELS`).
+        distortion_coeffs: (n,) the model's coefficients: equidistant k1..k4; radtan k1, k2, p1, p2 (Kalibr)
+            or k1, k2, p1, p2, k3 (OpenCV); none: no coefficients, or all-zero ones.
         resolution: (W, H) in pixels (Kalibr's order).
         rectification_matrix: (3, 3) rotation from camera to rectified frame, or None if unknown.
         projection_matrix: (3, 4) rectified projection, or None if unknown.
@@ -108,11 +150,11 @@ class CameraCalibration:
             raise CalibrationError(f"intrinsics: expected (fx, fy, cx, cy) with fx, fy > 0, got "
                                    f"{self.intrinsics}")
         object.__setattr__(self, "intrinsics", k)
-        if self.distortion_model != "equidistant":
-            raise CalibrationError(f"distortion_model: only 'equidistant' is supported, got "
-                                   f"{self.distortion_model!r}")
-        coeffs = _matrix("distortion_coeffs", self.distortion_coeffs, (4,))
-        object.__setattr__(self, "distortion_coeffs", coeffs)
+        if not isinstance(self.distortion_model, str) or self.distortion_model not in DISTORTION_MODELS:
+            raise CalibrationError(f"distortion_model: {self.distortion_model!r} is not supported (supported: "
+                                   f"{', '.join(DISTORTION_MODELS)})")
+        object.__setattr__(self, "distortion_coeffs",
+                           _model_coeffs(self.distortion_model, self.distortion_coeffs, "distortion_coeffs"))
         res = _whole_size(self.resolution)  # (int() truncated (346.5, 260.2), read "35" as 3 x 5 and True as 1)
         if res is None:
             raise CalibrationError(f"resolution: expected (W, H) positive whole numbers, got {self.resolution!r}")
@@ -281,14 +323,126 @@ def undistort_equidistant(xd, yd, k, *, iterations: int = 50,
     return xd * scale, yd * scale
 
 
+# -------------------------------------------------------------------- radial-tangential distortion
+
+#: :func:`undistort_radtan` takes a point as inverted where the distortion of its answer is within this of the
+#: distorted point (normalised units: 2e-10 px at f = 200 px); NaN where it is not.
+RADTAN_RESIDUAL_TOL = 1e-12
+
+
+def _radtan_coeffs(k) -> np.ndarray:
+    """(5,) k1, k2, p1, p2, k3 of Kalibr's 4 coefficients (k3 = 0) or OpenCV's 5."""
+    k = np.asarray(k, dtype=np.float64).ravel()
+    if k.shape not in ((4,), (5,)):
+        raise CalibrationError(f"radtan distortion needs 4 coefficients k1, k2, p1, p2 (Kalibr) or 5 k1, k2, p1, "
+                               f"p2, k3 (OpenCV), got {k.shape[0]}")
+    return k if k.shape == (5,) else np.append(k, 0.0)
+
+
+def _radtan(x, y, k) -> tuple[np.ndarray, ...]:
+    """(xd, yd) of :func:`distort_radtan` and its Jacobian's entries (d xd/dx, d xd/dy = d yd/dx, d yd/dy)."""
+    k1, k2, p1, p2, k3 = k
+    x2, y2, xy = x * x, y * y, x * y
+    r2 = x2 + y2
+    a = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    da = k1 + r2 * (2.0 * k2 + r2 * 3.0 * k3)  # d a / d r^2
+    xd = x * a + 2.0 * p1 * xy + p2 * (r2 + 2.0 * x2)
+    yd = y * a + p1 * (r2 + 2.0 * y2) + 2.0 * p2 * xy
+    jxx = a + 2.0 * x2 * da + 2.0 * p1 * y + 6.0 * p2 * x
+    jxy = 2.0 * xy * da + 2.0 * p1 * x + 2.0 * p2 * y
+    jyy = a + 2.0 * y2 * da + 6.0 * p1 * y + 2.0 * p2 * x
+    return xd, yd, jxx, jxy, jyy
+
+
+def distort_radtan(xn, yn, k) -> tuple[np.ndarray, np.ndarray]:
+    """Apply the radial-tangential (plumb-bob) model to normalised, undistorted coordinates.
+
+    Args:
+        xn, yn: arrays of normalised coordinates (same shape).
+        k: (4,) k1, k2, p1, p2 (Kalibr's radtan) or (5,) k1, k2, p1, p2, k3 (OpenCV's order).
+    Returns:
+        (xd, yd) distorted normalised coordinates, float64:
+        ``xd = xn a + 2 p1 xn yn + p2 (r^2 + 2 xn^2)``, ``yd = yn a + p1 (r^2 + 2 yn^2) + 2 p2 xn yn``
+        with ``a = 1 + k1 r^2 + k2 r^4 + k3 r^6``.
+    """
+    k = _radtan_coeffs(k)
+    xd, yd, *_ = _radtan(np.asarray(xn, dtype=np.float64), np.asarray(yn, dtype=np.float64), k)
+    return xd, yd
+
+
+def _radtan_fold_r2(k) -> float:
+    """The smallest ``r^2 > 0`` at which the radial part ``r a(r^2)`` stops increasing (inf where it never does):
+    beyond it the model folds back and a distorted point has a second, spurious preimage."""
+    k1, k2, _, _, k3 = k
+    roots = np.roots([7.0 * k3, 5.0 * k2, 3.0 * k1, 1.0])  # d (r a) / dr = 1 + 3 k1 r^2 + 5 k2 r^4 + 7 k3 r^6
+    real = roots.real[(np.abs(roots.imag) <= 1e-12 * np.abs(roots)) & (roots.real > 0)]
+    return float(real.min()) if real.size else np.inf
+
+
+def undistort_radtan(xd, yd, k, *, iterations: int = 50,
+                     tol: float = 1e-14) -> tuple[np.ndarray, np.ndarray]:
+    """Invert :func:`distort_radtan` by Newton's method in two dimensions, from ``(xd, yd)``.
+
+    Args:
+        xd, yd: distorted normalised coordinates.
+        k: (4,) k1, k2, p1, p2 or (5,) k1, k2, p1, p2, k3.
+        iterations: Newton steps at most; tol: stop when every step is below it (normalised units).
+    Returns:
+        (xn, yn) undistorted normalised coordinates, float64; NaN where Newton did not converge (the distortion
+        of its answer more than :data:`RADTAN_RESIDUAL_TOL` from the point) or converged to a point the lens
+        does not see as that one: at or beyond the radius where the radial part folds back
+        (``d(r a)/dr <= 0``), or where the model's Jacobian is not positive (a spurious preimage).
+    """
+    k = _radtan_coeffs(k)
+    iterations = _number(iterations, "iterations", integer=True)
+    if iterations < 1:
+        raise CalibrationError(f"iterations must be >= 1, got {iterations}")
+    tol = _number(tol, "tol")
+    if not tol >= 0:
+        raise CalibrationError(f"tol must be >= 0, got {tol}")
+    xd = np.asarray(xd, dtype=np.float64)
+    yd = np.asarray(yd, dtype=np.float64)
+    x, y = xd.copy(), yd.copy()
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        for _ in range(iterations):
+            fx, fy, jxx, jxy, jyy = _radtan(x, y, k)
+            rx, ry = fx - xd, fy - yd
+            det = jxx * jyy - jxy * jxy
+            sx = (jyy * rx - jxy * ry) / det
+            sy = (jxx * ry - jxy * rx) / det
+            x, y = x - sx, y - sy
+            step = np.maximum(np.abs(sx), np.abs(sy))
+            if np.all(~np.isfinite(step) | (step < tol)):
+                break
+        fx, fy, jxx, jxy, jyy = _radtan(x, y, k)
+        residual = np.hypot(fx - xd, fy - yd)
+        bad = (~np.isfinite(x) | ~np.isfinite(y) | ~(residual <= RADTAN_RESIDUAL_TOL)
+               | ~(jxx * jyy - jxy * jxy > 0) | ~(x * x + y * y < _radtan_fold_r2(k)))
+    return np.where(bad, np.nan, x), np.where(bad, np.nan, y)
+
+
+def _no_distortion(x, y, k) -> tuple[np.ndarray, np.ndarray]:
+    """The ``none`` model both ways: the coordinates, float64 copies."""
+    return np.array(x, dtype=np.float64), np.array(y, dtype=np.float64)
+
+
+def _lens(cal: CameraCalibration):
+    """``(distort, undistort)`` of ``cal``'s distortion model, each ``f(x, y, coeffs) -> (x', y')`` on normalised
+    coordinates (the model and its coefficient count are checked when ``cal`` is made)."""
+    return {"equidistant": (distort_equidistant, undistort_equidistant),
+            "radtan": (distort_radtan, undistort_radtan),
+            "none": (_no_distortion, _no_distortion)}[cal.distortion_model]
+
+
 # ---------------------------------------------------------------------------------- rectification
 
 def raw_to_rectified(cal: CameraCalibration, x, y) -> tuple[np.ndarray, np.ndarray]:
-    """Rectified pixel coordinates of raw pixels (x, y): undistort, rotate by R, project by P[:, :3]."""
+    """Rectified pixel coordinates of raw pixels (x, y): undistort (the calibration's model; NaN where it cannot
+    be inverted), rotate by R, project by P[:, :3]."""
     r, p = cal._require_rectification()
     fx, fy, cx, cy = cal.intrinsics
-    xn, yn = undistort_equidistant((np.asarray(x, dtype=np.float64) - cx) / fx,
-                                   (np.asarray(y, dtype=np.float64) - cy) / fy, cal.distortion_coeffs)
+    xn, yn = _lens(cal)[1]((np.asarray(x, dtype=np.float64) - cx) / fx,
+                           (np.asarray(y, dtype=np.float64) - cy) / fy, cal.distortion_coeffs)
     ray = np.einsum("ij,j...->i...", p[:, :3] @ r, np.stack([xn, yn, np.ones_like(xn)]))
     with np.errstate(invalid="ignore", divide="ignore"):
         return ray[0] / ray[2], ray[1] / ray[2]
@@ -303,7 +457,7 @@ def rectified_to_raw(cal: CameraCalibration, x, y) -> tuple[np.ndarray, np.ndarr
     with np.errstate(invalid="ignore", divide="ignore"):
         xn, yn = ray[0] / ray[2], ray[1] / ray[2]
     behind = ray[2] <= 0
-    xd, yd = distort_equidistant(xn, yn, cal.distortion_coeffs)
+    xd, yd = _lens(cal)[0](xn, yn, cal.distortion_coeffs)
     fx, fy, cx, cy = cal.intrinsics
     return np.where(behind, np.nan, fx * xd + cx), np.where(behind, np.nan, fy * yd + cy)
 
@@ -758,6 +912,10 @@ def _camera_from_yaml(entry, cam: str, source: str) -> CameraCalibration:
         if key not in entry:
             raise CalibrationError(f"{source}: missing key {cam}/{key}")
     model = entry.get("distortion_model", "equidistant")
+    camera_model = entry.get("camera_model", "pinhole")
+    if camera_model != "pinhole":  # (Kalibr's omni, ds, eucm: other intrinsics, another projection)
+        raise CalibrationError(f"{source}: {cam}: camera_model {camera_model!r} is not supported (only 'pinhole', "
+                               "intrinsics [fx, fy, cx, cy])")
     known = {"intrinsics", "distortion_coeffs", "distortion_model", "resolution", "rectification_matrix",
              "projection_matrix", "T_cn_cnm1"}
     try:
@@ -820,7 +978,8 @@ def read_camera(yaml_path, cam: str = "cam0") -> CameraCalibration:
 def read_camchain(yaml_path) -> StereoCalibration:
     """Read a Kalibr camchain YAML (``camchain-imucam-<scene>.yaml``): cam0 = left, cam1 = right.
 
-    Per camera: intrinsics [fx, fy, cx, cy], distortion_model (equidistant), distortion_coeffs,
+    Per camera: camera_model (pinhole, the default), intrinsics [fx, fy, cx, cy], distortion_model (equidistant,
+    the default, radtan or none: :data:`DISTORTION_MODELS`), distortion_coeffs,
     resolution [W, H], rectification_matrix (3x3), projection_matrix (3x4), T_cn_cnm1 (4x4, cam1).
     Other keys (T_cam_imu, rostopic, ...) are kept in ``CameraCalibration.extras``. A ``T_cn_cnm1`` that
     disagrees with the rectification (:func:`extrinsics_mismatch`) gives a :class:`CalibrationWarning`.
