@@ -26,6 +26,7 @@ PyYAML is not a dependency: :func:`read_camchain` parses the simple YAML subset 
 
 from __future__ import annotations
 
+import dataclasses
 import re
 import warnings
 from dataclasses import dataclass, field
@@ -131,7 +132,8 @@ class CameraCalibration:
             or k1, k2, p1, p2, k3 (OpenCV); none: no coefficients, or all-zero ones.
         resolution: (W, H) in pixels (Kalibr's order).
         rectification_matrix: (3, 3) rotation from camera to rectified frame, or None if unknown.
-        projection_matrix: (3, 4) rectified projection, or None if unknown.
+        projection_matrix: (3, 4) rectified projection, or None if unknown (a monocular calibration without
+            either: :meth:`with_monocular_rectification` gives its R = identity, P = [K | 0]).
         T_cn_cnm1: (4, 4) transform from the previous camera's frame into this one, or None (cam0).
     """
 
@@ -184,6 +186,29 @@ class CameraCalibration:
         """(f_x, f_y, c_x, c_y) of the rectified camera, from the projection matrix."""
         p = self._require_rectification()[1]
         return float(p[0, 0]), float(p[1, 1]), float(p[0, 2]), float(p[1, 2])
+
+    def with_monocular_rectification(self) -> CameraCalibration:
+        """This camera with its rectification completed by the monocular convention, where its entry has neither
+        ``rectification_matrix`` nor ``projection_matrix`` (a plain Kalibr calibration of one camera): the
+        rectified camera is then the undistorted raw one, ``R`` = identity and ``P = [K | 0]`` (the raw
+        intrinsics, no rotation, no baseline). ``self`` where it has both. A :class:`CalibrationError` where it has
+        only one of them (which the other should be is not known).
+
+        For one camera's solve only: a stereo pair needs its real rectification (the common rectified frame and
+        the baseline in ``P`` of cam1), which this convention would set to a baseline of 0.
+        """
+        has_r, has_p = self.rectification_matrix is not None, self.projection_matrix is not None
+        if has_r and has_p:
+            return self
+        if has_r or has_p:
+            given, missing = (("rectification_matrix", "projection_matrix") if has_r
+                              else ("projection_matrix", "rectification_matrix"))
+            raise CalibrationError(f"this calibration has a {given} but no {missing}: give both, or neither for "
+                                   "a monocular calibration (R = identity, P = [K | 0])")
+        p = np.zeros((3, 4))
+        p[:, :3] = self.K
+        return dataclasses.replace(self, rectification_matrix=np.eye(3), projection_matrix=p,
+                                   extras=dict(self.extras))
 
     def _require_rectification(self) -> tuple[np.ndarray, np.ndarray]:
         if self.rectification_matrix is None or self.projection_matrix is None:

@@ -367,12 +367,14 @@ def _egomotion_solver(args, source, config=None):
     path = _camchain_path(args.calib)
     try:
         camera_name = getattr(args, "camera", None) or "left"
+        key = "cam1" if camera_name == "right" else "cam0"
         if args.method == "stereo-egomotion":
             stereo = read_camchain(path)
+            _require_stereo_rectification(stereo)
             calib = stereo.left
-        else:  # one camera: the calibration needs no other
-            calib = read_camera(path, "cam1" if camera_name == "right" else "cam0")
-        cam = _pinhole(calib, "cam1" if camera_name == "right" else "cam0")
+        else:  # one camera: the calibration needs no other, nor a rectification (R = I, P = [K | 0] then)
+            calib = _monocular_rectified(read_camera(path, key), key)
+        cam = _pinhole(calib, key)
         cam.check_sensor_size(source.sensor_size)
         # the rectification maps, read once (both cameras' for the stereo solver)
         maps = (calibration_maps(path, need_right=args.method == "stereo-egomotion" or camera_name == "right",
@@ -586,6 +588,33 @@ def _note_distortion(calib) -> None:
     note = distortion_note(calib)
     if note:
         print(f"cmax: note: {note}; pass --rectify (with the calibration folder's maps)", file=sys.stderr)
+
+
+def _monocular_rectified(calib, key: str):
+    """``calib`` (camchain entry ``key``) for a one-camera solve: where it has no ``rectification_matrix`` and no
+    ``projection_matrix`` (a plain Kalibr calibration), its rectified camera is the undistorted one, R = identity
+    and P = [K | 0] (``CameraCalibration.with_monocular_rectification``), with a note saying so."""
+    done = calib.with_monocular_rectification()
+    if done is not calib:
+        print(f"cmax: note: --calib: {key} has no rectification_matrix / projection_matrix (a monocular "
+              "calibration): its rectified camera is taken to be the undistorted one, R = identity, P = [K | 0]",
+              file=sys.stderr)
+    return done
+
+
+def _require_stereo_rectification(stereo) -> None:
+    """A CalibrationError naming the camera unless both of ``stereo`` have a ``rectification_matrix`` and a
+    ``projection_matrix``: the stereo solver needs their common rectified frame and cam1's baseline, which the
+    monocular convention (R = identity, P = [K | 0]) would make 0."""
+    from eval.calibration import CalibrationError
+
+    for key, cam in (("cam0", stereo.left), ("cam1", stereo.right)):
+        missing = [name for name in ("rectification_matrix", "projection_matrix") if getattr(cam, name) is None]
+        if missing:
+            raise CalibrationError(f"{key} has no {' / '.join(missing)}: --method stereo-egomotion needs the stereo "
+                                   "rectification of both cameras (their common rectified frame, the baseline from "
+                                   "cam1's projection_matrix), as Kalibr's stereo calibration with rectification "
+                                   "gives it; a baseline is never assumed")
 
 
 def _pinhole(calib, key: str):
@@ -1596,8 +1625,8 @@ def _run_baseline(args) -> int:
     like = read_result(args.like)
     path = _camchain_path(args.calib)
     try:
-        cam = PinholeCamera.from_calibration(read_camera(path, "cam1" if like.attrs.get("camera") == "right"
-                                                         else "cam0"))
+        key = "cam1" if like.attrs.get("camera") == "right" else "cam0"
+        cam = PinholeCamera.from_calibration(_monocular_rectified(read_camera(path, key), key))
         if args.train_gt is not None:
             stats = training_statistics(args.train_gt)
         else:

@@ -190,3 +190,27 @@ def test_a_kalibr_radtan_camchain_reads_and_writes_back(tmp_path):
     with pytest.raises(CalibrationError, match=rf"{path}: cam0: camera_model 'omni' is not supported \(only "
                                                r"'pinhole', intrinsics \[fx, fy, cx, cy\]\)"):
         read_camera(path)
+
+
+def test_monocular_rectification_is_the_undistorted_pinhole():
+    from cmax.camera import PinholeCamera
+
+    plain = CameraCalibration(ECD_K, "radtan", ECD_D, ECD_RES, None, None, extras={"rostopic": "/dvs/events"})
+    done = plain.with_monocular_rectification()
+    np.testing.assert_array_equal(done.rectification_matrix, np.eye(3))
+    np.testing.assert_array_equal(done.projection_matrix, np.hstack([plain.K, np.zeros((3, 1))]))
+    assert plain.rectification_matrix is None and plain.projection_matrix is None  # a copy
+    assert done.intrinsics == plain.intrinsics and done.extras == plain.extras and done.extras is not plain.extras
+    cam = PinholeCamera.from_calibration(done)
+    assert (cam.fx, cam.fy, cam.cx, cam.cy, cam.baseline_m) == (*ECD_K, 0.0) and cam.sensor_size == (180, 240)
+    # its rectified pixels are the undistorted raw ones, through the same intrinsics
+    fx, fy, cx, cy = ECD_K
+    x, y = raw_to_rectified(done, np.array([3.0, 200.0]), np.array([5.0, 170.0]))
+    xn, yn = undistort_radtan((np.array([3.0, 200.0]) - cx) / fx, (np.array([5.0, 170.0]) - cy) / fy, ECD_D)
+    np.testing.assert_allclose(x, fx * xn + cx, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(y, fy * yn + cy, rtol=0, atol=1e-12)
+    assert MVSEC_INDOOR_FLYING_LEFT.with_monocular_rectification() is MVSEC_INDOOR_FLYING_LEFT
+    for r, p, message in ((np.eye(3), None, "has a rectification_matrix but no projection_matrix"),
+                          (None, done.projection_matrix, "has a projection_matrix but no rectification_matrix")):
+        with pytest.raises(CalibrationError, match=message + r": give both, or neither for a monocular calibration"):
+            CameraCalibration(ECD_K, "radtan", ECD_D, ECD_RES, r, p).with_monocular_rectification()

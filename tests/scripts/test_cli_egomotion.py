@@ -353,6 +353,67 @@ def test_monocular_methods_take_a_one_camera_calibration(sim, tmp_path, capsys):
     assert rc == 2 and "missing key cam1" in err
 
 
+def _plain_kalibr(sim, path: Path, cameras=("cam0",), model="radtan", coeffs=(0.0, 0.0, 0.0, 0.0), extra="") -> Path:
+    """A Kalibr camchain of the simulator's cameras as a plain calibration: camera_model pinhole, ``model`` with
+    ``coeffs``, no rectification_matrix / projection_matrix (``extra``: lines added to each entry)."""
+    from eval.calibration import read_camchain
+
+    st = read_camchain(sim["camchain"])
+    lines = []
+    for name, cam in zip(("cam0", "cam1"), (st.left, st.right), strict=True):
+        if name in cameras:
+            lines += [f"{name}:", "  camera_model: pinhole", f"  distortion_model: {model}",
+                      "  distortion_coeffs: [" + ", ".join(repr(float(c)) for c in coeffs) + "]",
+                      "  intrinsics: [" + ", ".join(repr(v) for v in cam.intrinsics) + "]",
+                      f"  resolution: [{cam.resolution[0]}, {cam.resolution[1]}]", *extra.splitlines()]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def test_monocular_methods_take_a_calibration_without_rectification(sim, tmp_path, capsys):
+    """A plain Kalibr calibration (no rectification_matrix / projection_matrix; here the simulator's ideal pinhole
+    as radtan with zero coefficients) was refused ("the calibration has no rectified projection_matrix"); the
+    monocular methods now take its rectified camera as the undistorted one, R = identity, P = [K | 0], with a note,
+    and solve as on the simulator's own calibration. The stereo method still refuses it, saying why."""
+    plain = _plain_kalibr(sim, tmp_path / "plain" / "camchain-davis.yaml")
+    runs = {}
+    for name, calib in (("sim", sim["calib_dir"]), ("plain", plain)):
+        out = tmp_path / f"{name}.h5"
+        rc, _, err = cli(capsys, "solve", sim["data"], "--out", out, "--method", "rotation", "--calib", calib,
+                         "--no-progress", "--frame-step", 6)
+        assert rc == 0, err
+        note = ("cmax: note: --calib: cam0 has no rectification_matrix / projection_matrix (a monocular calibration): "
+                "its rectified camera is taken to be the undistorted one, R = identity, P = [K | 0]")
+        assert (note in err) == (name == "plain"), err
+        runs[name] = read_result(out, load_flow=False)
+    assert "ok" in runs["sim"].status and runs["plain"].status == runs["sim"].status
+    np.testing.assert_array_equal(runs["plain"].extras["angular_velocity_rad_per_s"],
+                                  runs["sim"].extras["angular_velocity_rad_per_s"])
+    # cmax baseline on such a calibration: the same camera
+    bases = []
+    for calib in (sim["calib_dir"], plain):
+        base = tmp_path / f"base_{len(bases)}.h5"
+        rc, _, err = cli(capsys, "baseline", "--like", tmp_path / "plain.h5", "--train-gt", sim["gt"], "--calib", calib,
+                         "--out", base)
+        assert rc == 0, err
+        bases.append(read_result(base))
+    np.testing.assert_array_equal(bases[0].flow_px_per_s, bases[1].flow_px_per_s)
+    # stereo: no baseline is made up
+    both = _plain_kalibr(sim, tmp_path / "both" / "camchain-davis.yaml", cameras=("cam0", "cam1"))
+    rc, _, err = cli(capsys, "solve", sim["data"], "--out", tmp_path / "st.h5", "--method", "stereo-egomotion",
+                     "--calib", both, "--no-progress")
+    assert rc == 2 and ("cam0 has no rectification_matrix / projection_matrix: --method stereo-egomotion needs the "
+                        "stereo rectification of both cameras") in err
+    # one of the two matrices alone: which the other should be is not known
+    half = _plain_kalibr(sim, tmp_path / "half" / "camchain-davis.yaml",
+                         extra="  rectification_matrix: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]")
+    rc, _, err = cli(capsys, "solve", sim["data"], "--out", tmp_path / "h.h5", "--method", "egomotion",
+                     "--calib", half, "--no-progress")
+    assert rc == 2 and (f"--calib {half}: this calibration has a rectification_matrix but no projection_matrix: give "
+                        "both, or neither for a monocular calibration (R = identity, P = [K | 0])") in err, err
+
+
 def test_calibration_errors_name_the_camera(sim, tmp_path, capsys):
     import dataclasses
 
@@ -363,7 +424,8 @@ def test_calibration_errors_name_the_camera(sim, tmp_path, capsys):
         st, right=dataclasses.replace(st.right, projection_matrix=None, rectification_matrix=None)))
     rc, _, err = cli(capsys, "solve", sim["data"], "--out", tmp_path / "a.h5", "--method", "stereo-egomotion",
                      "--calib", bare, "--no-progress")
-    assert rc == 2 and "cam1: the calibration has no rectified projection_matrix" in err
+    assert rc == 2 and ("cam1 has no rectification_matrix / projection_matrix: --method stereo-egomotion needs the "
+                        "stereo rectification of both cameras") in err and "a baseline is never assumed" in err
     assert err.count(str(bare)) == 1  # the path once
     p = st.right.projection_matrix.copy()
     p[0, 3] = 0.0
