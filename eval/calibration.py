@@ -48,11 +48,13 @@ __all__ = [
     "RectificationMaps",
     "StereoCalibration",
     "calibration_maps",
+    "computed_rectification_maps",
     "covering_canvas",
     "distort_equidistant",
     "distort_radtan",
     "distortion_note",
     "find_camchain",
+    "has_calibration_maps",
     "parse_simple_yaml",
     "raw_to_rectified",
     "read_camchain",
@@ -681,12 +683,14 @@ MAX_CANVAS_AREA_RATIO = 16
 
 @dataclass(frozen=True, eq=False)
 class RectificationMaps:
-    """Forward rectification maps, each (H, W) float64 (right ones None when the scene has none)."""
+    """Forward rectification maps, each (H, W) float64 (right ones None when the scene has none); ``computed``:
+    made from the calibration (:func:`computed_rectification_maps`), not read from map files."""
 
     left_x: np.ndarray
     left_y: np.ndarray
     right_x: np.ndarray | None = None
     right_y: np.ndarray | None = None
+    computed: bool = False
 
 
 def calibration_maps(camchain, need_right: bool = True, sensor_size=None) -> RectificationMaps:
@@ -709,6 +713,31 @@ def calibration_maps(camchain, need_right: bool = True, sensor_size=None) -> Rec
         raise CalibrationError(f"{folder}: {scene}_right_x_map.txt: missing (the right camera's events are "
                                "rectified too)")
     return maps
+
+
+def has_calibration_maps(camchain) -> bool:
+    """Whether the folder of a camchain YAML holds any rectification map file (``*_{left,right}_{x,y}_map.txt``,
+    MVSEC's and the simulator's): :func:`calibration_maps` then reads them (and names what is missing or wrong
+    among them); where there is none, :func:`computed_rectification_maps` makes them from the calibration."""
+    folder = Path(camchain).parent
+    return any(next(folder.glob(f"*_{side}_{axis}_map.txt"), None) is not None
+               for side in ("left", "right") for axis in ("x", "y"))
+
+
+def computed_rectification_maps(cal: CameraCalibration, name: str = "the camera") -> tuple[np.ndarray, np.ndarray]:
+    """The forward maps of ``cal`` computed from its calibration (:func:`rectification_maps`: its distortion model,
+    ``rectification_matrix`` and ``projection_matrix``), for a calibration folder without map files. A
+    :class:`CalibrationError` naming ``name`` where a raw pixel gets no rectified point (its distortion cannot be
+    inverted there: coefficients that do not describe a lens over the whole sensor), as a map file holding NaN
+    is refused."""
+    mx, my = rectification_maps(cal)
+    bad = ~(np.isfinite(mx) & np.isfinite(my))
+    if bad.any():
+        y, x = np.argwhere(bad)[0]
+        raise CalibrationError(f"{name}: the calibration's {cal.distortion_model} distortion cannot be inverted at "
+                               f"{int(bad.sum())} of its {bad.size} raw pixels (the first at x = {x}, y = {y}): no "
+                               "rectification maps can be computed from it")
+    return mx, my
 
 
 def _map_path(folder, scene: str, side: str, axis: str) -> Path:

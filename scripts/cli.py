@@ -354,7 +354,6 @@ def _egomotion_solver(args, source, config=None):
     from cmax.stereo import StereoEgomotionSolver
     from eval.calibration import (
         CalibrationError,
-        calibration_maps,
         covering_canvas,
         raw_depth_ratio,
         read_camchain,
@@ -376,9 +375,9 @@ def _egomotion_solver(args, source, config=None):
             calib = _monocular_rectified(read_camera(path, key), key)
         cam = _pinhole(calib, key)
         cam.check_sensor_size(source.sensor_size)
-        # the rectification maps, read once (both cameras' for the stereo solver)
-        maps = (calibration_maps(path, need_right=args.method == "stereo-egomotion" or camera_name == "right",
-                                 sensor_size=tuple(source.sensor_size)) if args.rectify else None)
+        # the rectification maps, read (or computed) once (both cameras' for the stereo solver)
+        maps = (_rectification_maps(path, calib, stereo.right if args.method == "stereo-egomotion" else None,
+                                    camera_name, tuple(source.sensor_size)) if args.rectify else None)
         if not args.rectify:
             _note_distortion(calib)
         # the rectified canvas: the image itself, or one holding every raw pixel's rectified point, on which
@@ -439,6 +438,8 @@ def _egomotion_solver(args, source, config=None):
                                      and calib.projection_matrix is not None else None, camera=cam,
                                      offset=offset, canvas_size=canvas)
             attrs["rectified_events"] = True
+            if maps.computed:  # (not for map files: --resume of earlier results still matches)
+                attrs["rectification_maps"] = "computed from the calibration"
             if canvas is not None:  # (not for the image itself: --resume of earlier results still matches)
                 attrs["rectified_canvas"] = {"offset_px": list(offset), "size": list(canvas),
                                              "kind": args.rectify_canvas}
@@ -587,7 +588,34 @@ def _note_distortion(calib) -> None:
 
     note = distortion_note(calib)
     if note:
-        print(f"cmax: note: {note}; pass --rectify (with the calibration folder's maps)", file=sys.stderr)
+        print(f"cmax: note: {note}; pass --rectify (with the calibration folder's maps, or maps computed from the "
+              "calibration where it has none)", file=sys.stderr)
+
+
+def _rectification_maps(path: Path, calib, right, camera_name: str, sensor_size):
+    """``--rectify``'s maps (``eval.calibration.RectificationMaps``, with ``computed``): the calibration folder's map
+    files where it has any (MVSEC's, the simulator's; ``calibration_maps``, its errors), else computed from the
+    calibration itself (``computed_rectification_maps``), with a note. ``calib``: the solved camera's entry;
+    ``right``: cam1's for the stereo solver, else None."""
+    from eval.calibration import (
+        RectificationMaps,
+        calibration_maps,
+        computed_rectification_maps,
+        has_calibration_maps,
+    )
+
+    if has_calibration_maps(path):
+        return calibration_maps(path, need_right=right is not None or camera_name == "right", sensor_size=sensor_size)
+    print(f"cmax: note: --rectify: {path.parent} holds no rectification maps (<scene>_left_x_map.txt ...); they are "
+          f"computed from the calibration (its {calib.distortion_model} distortion and rectification)", file=sys.stderr)
+    key = "cam1" if camera_name == "right" else "cam0"
+    mx, my = computed_rectification_maps(calib, key)
+    if right is not None:
+        return RectificationMaps(mx, my, *computed_rectification_maps(right, "cam1"), computed=True)
+    # one camera: its maps where the solve reads them (the right slots too for --camera right; a covering canvas
+    # then holds that camera's points alone)
+    return RectificationMaps(mx, my, mx, my, computed=True) if camera_name == "right" else RectificationMaps(
+        mx, my, computed=True)
 
 
 def _monocular_rectified(calib, key: str):

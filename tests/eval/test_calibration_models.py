@@ -214,3 +214,27 @@ def test_monocular_rectification_is_the_undistorted_pinhole():
                           (None, done.projection_matrix, "has a projection_matrix but no rectification_matrix")):
         with pytest.raises(CalibrationError, match=message + r": give both, or neither for a monocular calibration"):
             CameraCalibration(ECD_K, "radtan", ECD_D, ECD_RES, r, p).with_monocular_rectification()
+
+
+def test_maps_are_computed_where_the_folder_has_no_map_files(tmp_path):
+    from eval.calibration import computed_rectification_maps, has_calibration_maps, write_rectification_maps
+
+    camchain = tmp_path / "camchain-davis.yaml"
+    assert not has_calibration_maps(camchain)
+    (tmp_path / "notes_map.txt").write_text("1\n")  # not a rectification map's name
+    assert not has_calibration_maps(camchain)
+    write_rectification_maps(tmp_path, "s", np.zeros((2, 3)), np.zeros((2, 3)), np.zeros((2, 3)), np.zeros((2, 3)))
+    for name in ("s_left_x_map.txt", "s_left_y_map.txt", "s_right_x_map.txt"):
+        assert has_calibration_maps(camchain)  # any one of a scene's maps: calibration_maps names what is missing
+        (tmp_path / name).unlink()
+    assert has_calibration_maps(camchain)
+    (tmp_path / "s_right_y_map.txt").unlink()
+    assert not has_calibration_maps(camchain)
+    mx, my = computed_rectification_maps(MVSEC_INDOOR_FLYING_LEFT)
+    ref = rectification_maps(MVSEC_INDOOR_FLYING_LEFT)
+    np.testing.assert_array_equal(mx, ref[0])
+    np.testing.assert_array_equal(my, ref[1])
+    folded = radtan_cam(d=(-2.0, 0.0, 0.0, 0.0))  # folds back at r = 0.41: the sensor's outer pixels have no point
+    with pytest.raises(CalibrationError, match=r"cam1: the calibration's radtan distortion cannot be inverted at "
+                                               r"\d+ of its 43200 raw pixels \(the first at x = 0, y = 0\)"):
+        computed_rectification_maps(folded, "cam1")

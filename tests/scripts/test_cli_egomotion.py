@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -484,15 +485,63 @@ def test_rectify_undoes_the_maps_and_returns_raw_grid_outputs(sim, tmp_path, cap
                "--frame-step", 3)[0] == 0
     assert not np.array_equal(read_result(plain, load_flow=False).extras["angular_velocity_rad_per_s"],
                               res0["rotation"].extras["angular_velocity_rad_per_s"])
-    # bad uses: the patch solver, a folder without maps
+    # bad uses: the patch solver, a folder with some map files but not the left camera's x map
     rc, _, err = cli(capsys, "solve", data, "--out", tmp_path / "p.h5", "--rectify", "--no-progress")
     assert rc == 2 and "--rectify applies to the egomotion methods" in err
     nomaps = tmp_path / "nomaps"
     nomaps.mkdir()
     shutil.copy(next(calib.glob("camchain*.yaml")), nomaps)
+    shutil.copy(calib / "mirrored_left_y_map.txt", nomaps)
     rc, _, err = cli(capsys, "solve", data, "--out", tmp_path / "q.h5", "--method", "rotation", "--calib", nomaps,
                      "--rectify", "--no-progress")
-    assert rc == 2 and "needs one <scene>_left_x_map.txt" in err
+    assert rc == 2 and "needs one <scene>_left_x_map.txt in the calibration folder, found 0" in err
+
+
+def test_rectify_computes_the_maps_of_a_folder_without_map_files(sim, tmp_path, capsys):
+    """--rectify needed the folder's <scene>_left_x_map.txt ("rectifying the events needs one ..."); a folder
+    without map files now has them computed from the calibration, with a note. The simulator's ideal pinhole as a
+    plain Kalibr radtan calibration (zero coefficients, no rectification_matrix / projection_matrix) solves as on
+    the simulator's own calibration and its identity map files."""
+    plain = _plain_kalibr(sim, tmp_path / "plain" / "camchain-davis.yaml", cameras=("cam0", "cam1"))
+    runs = {}
+    for name, calib, camera in (("sim", sim["calib_dir"], "left"), ("yaml", plain, "left"),
+                                ("folder", plain.parent, "left"), ("sim_right", sim["calib_dir"], "right"),
+                                ("right", plain, "right")):
+        out = tmp_path / f"{name}.h5"
+        rc, _, err = cli(capsys, "solve", sim["data"], "--out", out, "--method", "rotation", "--calib", calib,
+                         "--camera", camera, "--no-progress", "--frame-step", 3, "--rectify")
+        assert rc == 0, err
+        note = (f"cmax: note: --rectify: {plain.parent} holds no rectification maps (<scene>_left_x_map.txt ...); "
+                "they are computed from the calibration (its radtan distortion and rectification)")
+        assert (note in err) == (not name.startswith("sim")), err
+        runs[name] = read_result(out)
+        assert runs[name].attrs["rectified_events"]
+        assert runs[name].attrs.get("rectification_maps") == (None if name.startswith("sim")
+                                                              else "computed from the calibration")
+    for name, ref in (("yaml", "sim"), ("folder", "sim"), ("right", "sim_right")):
+        assert runs[name].status == runs[ref].status and "ok" in runs[ref].status
+        np.testing.assert_array_equal(runs[name].extras["angular_velocity_rad_per_s"],
+                                      runs[ref].extras["angular_velocity_rad_per_s"])
+        np.testing.assert_allclose(runs[name].flow_px_per_s, runs[ref].flow_px_per_s, rtol=1e-9, atol=1e-9)
+    assert not np.array_equal(runs["right"].extras["angular_velocity_rad_per_s"],
+                              runs["yaml"].extras["angular_velocity_rad_per_s"])  # the right camera's events
+    # stereo on a full camchain (its rectification) without map files: both cameras' maps computed
+    from eval.calibration import read_camchain
+
+    stereo = write_camchain(tmp_path / "stereo" / "camchain-sim.yaml", read_camchain(sim["camchain"]))
+    out = tmp_path / "stereo.h5"
+    rc, _, err = cli(capsys, "solve", sim["data"], "--out", out, "--method", "stereo-egomotion", "--calib", stereo,
+                     "--no-progress", "--frame-step", 12, "--rectify")
+    assert rc == 0 and "holds no rectification maps" in err, err
+    res = read_result(out, load_flow=False)
+    assert res.attrs["rectification_maps"] == "computed from the calibration" and "ok" in res.status
+    # a lens model that folds back inside the sensor has no maps to compute
+    folded = _plain_kalibr(sim, tmp_path / "folded" / "camchain-davis.yaml", coeffs=(-2.0, 0.0, 0.0, 0.0))
+    rc, _, err = cli(capsys, "solve", sim["data"], "--out", tmp_path / "f.h5", "--method", "rotation", "--calib",
+                     folded, "--no-progress", "--rectify")
+    assert rc == 2 and re.search(r"cam0: the calibration's radtan distortion cannot be inverted at \d+ of its "
+                                 r"22490 raw pixels \(the first at x = 0, y = 0\): no rectification maps can be "
+                                 r"computed from it", err), err
 
 
 def test_neighbour_refiner_solves_each_window_on_its_own_span(tmp_path):
