@@ -101,6 +101,19 @@ DISTORTION_MODELS = {
 }
 
 
+def _intrinsics(value) -> tuple[float, float, float, float] | None:
+    """``value`` as (fx, fy, cx, cy) floats: a sequence (or 1-D array) of four real numbers; None otherwise (a
+    bool, a string, a complex number or a nested sequence among them: ``np.asarray(..., float)`` took True as
+    1 px and "200" as 200)."""
+    try:
+        if isinstance(value, (str, bytes)) or np.ndim(value) != 1:
+            return None
+        items = tuple(_number(v, "intrinsics") for v in value)
+    except (TypeError, ValueError):  # (ValueError: numpy's, of a ragged sequence)
+        return None
+    return items if len(items) == 4 else None
+
+
 def _model_coeffs(model: str, value, name: str) -> np.ndarray:
     """The (n,) float64 coefficients ``value`` of ``model`` (read-only), a CalibrationError naming ``name``, the
     model and the count where they are not the model's."""
@@ -149,10 +162,10 @@ class CameraCalibration:
     extras: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        k = tuple(float(v) for v in np.asarray(self.intrinsics, dtype=np.float64).ravel())
-        if len(k) != 4 or not all(np.isfinite(k)) or k[0] <= 0 or k[1] <= 0:
-            raise CalibrationError(f"intrinsics: expected (fx, fy, cx, cy) with fx, fy > 0, got "
-                                   f"{self.intrinsics}")
+        k = _intrinsics(self.intrinsics)
+        if k is None or not all(np.isfinite(k)) or k[0] <= 0 or k[1] <= 0:
+            raise CalibrationError(f"intrinsics: expected (fx, fy, cx, cy), four real numbers with fx, fy > 0, got "
+                                   f"{self.intrinsics!r}")
         object.__setattr__(self, "intrinsics", k)
         if not isinstance(self.distortion_model, str) or self.distortion_model not in DISTORTION_MODELS:
             raise CalibrationError(f"distortion_model: {self.distortion_model!r} is not supported (supported: "

@@ -238,3 +238,20 @@ def test_maps_are_computed_where_the_folder_has_no_map_files(tmp_path):
     with pytest.raises(CalibrationError, match=r"cam1: the calibration's radtan distortion cannot be inverted at "
                                                r"\d+ of its 43200 raw pixels \(the first at x = 0, y = 0\)"):
         computed_rectification_maps(folded, "cam1")
+
+
+def test_intrinsics_must_be_four_real_numbers():
+    """np.asarray(intrinsics, float) took True as fx = 1 px, the string "200" as 200 and a (2, 2) array as four."""
+    p = np.array([[200.0, 0, 100.0, 0], [0, 200.0, 90.0, 0], [0, 0, 1, 0]])
+    for bad in ((True, 200.0, 100.0, 90.0), (200.0, np.bool_(True), 100.0, 90.0), ("200", 200.0, 100.0, 90.0),
+                (200.0, 200.0, 100.0 + 0j, 90.0), "2001", np.array([[200.0, 200.0], [100.0, 90.0]]),
+                (200.0, 200.0, 100.0), ((200.0, 1.0), 200.0, 100.0, 90.0), 200.0, None,
+                (200.0, 200.0, np.nan, 90.0), (0.0, 200.0, 100.0, 90.0)):
+        with pytest.raises(CalibrationError, match=r"intrinsics: expected \(fx, fy, cx, cy\), four real numbers with "
+                                                   r"fx, fy > 0, got "):
+            CameraCalibration(bad, "none", [], (240, 180), np.eye(3), p)
+    for good in ((np.float64(200.0), np.int64(200), np.float32(100.0), 90), np.array([200.0, 200.0, 100.0, 90.0]),
+                 [200, 200, 100, 90]):
+        cal = CameraCalibration(good, "none", [], (240, 180), np.eye(3), p)
+        assert cal.intrinsics == (200.0, 200.0, 100.0, 90.0) and all(type(v) is float for v in cal.intrinsics)
+
