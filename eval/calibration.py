@@ -101,6 +101,11 @@ DISTORTION_MODELS = {
 }
 
 
+#: :class:`CameraCalibration` refuses a ``projection_matrix`` whose left 3 x 3 block has a larger condition number
+#: (MVSEC's: 4.4e2; a singular one, which :func:`rectified_to_raw` inverts, is inf)
+MAX_PROJECTION_CONDITION = 1e12
+
+
 def _intrinsics(value) -> tuple[float, float, float, float] | None:
     """``value`` as (fx, fy, cx, cy) floats: a sequence (or 1-D array) of four real numbers; None otherwise (a
     bool, a string, a complex number or a nested sequence among them: ``np.asarray(..., float)`` took True as
@@ -180,8 +185,14 @@ class CameraCalibration:
             object.__setattr__(self, "rectification_matrix",
                                _matrix("rectification_matrix", self.rectification_matrix, (3, 3)))
         if self.projection_matrix is not None:
-            object.__setattr__(self, "projection_matrix",
-                               _matrix("projection_matrix", self.projection_matrix, (3, 4)))
+            p = _matrix("projection_matrix", self.projection_matrix, (3, 4))
+            with np.errstate(all="ignore"):
+                cond = float(np.linalg.cond(p[:, :3]))
+            if not cond < MAX_PROJECTION_CONDITION:  # (rectified_to_raw's inverse: a bare LinAlgError, or garbage)
+                raise CalibrationError(f"projection_matrix: its left 3 x 3 block is singular (condition number "
+                                       f"{cond:.3g}), so no rectified pixel can be mapped back to a ray; a "
+                                       "rectified camera's is [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]")
+            object.__setattr__(self, "projection_matrix", p)
         if self.T_cn_cnm1 is not None:
             object.__setattr__(self, "T_cn_cnm1", _matrix("T_cn_cnm1", self.T_cn_cnm1, (4, 4)))
 

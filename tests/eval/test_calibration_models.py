@@ -255,3 +255,22 @@ def test_intrinsics_must_be_four_real_numbers():
         cal = CameraCalibration(good, "none", [], (240, 180), np.eye(3), p)
         assert cal.intrinsics == (200.0, 200.0, 100.0, 90.0) and all(type(v) is float for v in cal.intrinsics)
 
+
+def test_a_singular_projection_matrix_is_refused(tmp_path):
+    """rectified_to_raw inverted P[:, :3]: a singular one ended in numpy's bare LinAlgError ('Singular matrix')."""
+    message = (r"projection_matrix: its left 3 x 3 block is singular \(condition number inf\), so no rectified pixel "
+               r"can be mapped back to a ray; a rectified camera's is \[\[fx, 0, cx\], \[0, fy, cy\], \[0, 0, 1\]\]")
+    for p in (np.zeros((3, 4)), np.array([[200.0, 0, 100.0, 0], [0, 200.0, 90.0, 0], [0, 0, 0, 0]]),
+              np.array([[200.0, 0, 100.0, 0], [400.0, 0, 200.0, 0], [0, 0, 1, 0]])):  # (rank 2)
+        with pytest.raises(CalibrationError, match=r"projection_matrix: its left 3 x 3 block is singular"):
+            CameraCalibration(ECD_K, "radtan", ECD_D, ECD_RES, np.eye(3), p)
+    with pytest.raises(CalibrationError, match=message):
+        CameraCalibration(ECD_K, "radtan", ECD_D, ECD_RES, np.eye(3), np.zeros((3, 4)))
+    path = tmp_path / "camchain-z.yaml"
+    path.write_text(KALIBR_RADTAN + "  rectification_matrix: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]\n"
+                    "  projection_matrix: [[0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]]\n")
+    with pytest.raises(CalibrationError, match=rf"{path}: cam0: " + message):
+        read_camera(path)
+    ok = radtan_cam()  # a rectified camera's is well conditioned
+    assert np.linalg.cond(ok.projection_matrix[:, :3]) < 1e4
+    assert np.isfinite(rectified_to_raw(ok, 10.0, 20.0)).all()
