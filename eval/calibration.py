@@ -217,20 +217,15 @@ class CameraCalibration:
         """This camera with its rectification completed by the monocular convention, where its entry has neither
         ``rectification_matrix`` nor ``projection_matrix`` (a plain Kalibr calibration of one camera): the
         rectified camera is then the undistorted raw one, ``R`` = identity and ``P = [K | 0]`` (the raw
-        intrinsics, no rotation, no baseline). ``self`` where it has both. A :class:`CalibrationError` where it has
-        only one of them (which the other should be is not known).
+        intrinsics, no rotation, no baseline). ``self`` where it has either: its rectified camera is that
+        ``P`` (with or without its ``R``, as before), and an ``R`` without a ``P`` stays an error where a
+        rectified camera is needed (which ``P`` goes with that rotation is not known).
 
         For one camera's solve only: a stereo pair needs its real rectification (the common rectified frame and
         the baseline in ``P`` of cam1), which this convention would set to a baseline of 0.
         """
-        has_r, has_p = self.rectification_matrix is not None, self.projection_matrix is not None
-        if has_r and has_p:
+        if self.rectification_matrix is not None or self.projection_matrix is not None:
             return self
-        if has_r or has_p:
-            given, missing = (("rectification_matrix", "projection_matrix") if has_r
-                              else ("projection_matrix", "rectification_matrix"))
-            raise CalibrationError(f"this calibration has a {given} but no {missing}: give both, or neither for "
-                                   "a monocular calibration (R = identity, P = [K | 0])")
         p = np.zeros((3, 4))
         p[:, :3] = self.K
         return dataclasses.replace(self, rectification_matrix=np.eye(3), projection_matrix=p,

@@ -210,10 +210,11 @@ def test_monocular_rectification_is_the_undistorted_pinhole():
     np.testing.assert_allclose(x, fx * xn + cx, rtol=0, atol=1e-12)
     np.testing.assert_allclose(y, fy * yn + cy, rtol=0, atol=1e-12)
     assert MVSEC_INDOOR_FLYING_LEFT.with_monocular_rectification() is MVSEC_INDOOR_FLYING_LEFT
-    for r, p, message in ((np.eye(3), None, "has a rectification_matrix but no projection_matrix"),
-                          (None, done.projection_matrix, "has a projection_matrix but no rectification_matrix")):
-        with pytest.raises(CalibrationError, match=message + r": give both, or neither for a monocular calibration"):
-            CameraCalibration(ECD_K, "radtan", ECD_D, ECD_RES, r, p).with_monocular_rectification()
+    # one of the two: left as it is (a P alone is the rectified camera, as cmax solve and baseline took it; an R
+    # alone has no P to go with it, PinholeCamera.from_calibration's error)
+    for r, p in ((np.eye(3), None), (None, 2.0 * done.projection_matrix)):
+        half = CameraCalibration(ECD_K, "radtan", ECD_D, ECD_RES, r, p)
+        assert half.with_monocular_rectification() is half
 
 
 def test_maps_are_computed_where_the_folder_has_no_map_files(tmp_path):

@@ -406,13 +406,12 @@ def test_monocular_methods_take_a_calibration_without_rectification(sim, tmp_pat
                      "--calib", both, "--no-progress")
     assert rc == 2 and ("cam0 has no rectification_matrix / projection_matrix: --method stereo-egomotion needs the "
                         "stereo rectification of both cameras") in err
-    # one of the two matrices alone: which the other should be is not known
+    # one of the two matrices alone is not completed: a rotation has no P to go with it
     half = _plain_kalibr(sim, tmp_path / "half" / "camchain-davis.yaml",
                          extra="  rectification_matrix: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]")
     rc, _, err = cli(capsys, "solve", sim["data"], "--out", tmp_path / "h.h5", "--method", "egomotion",
                      "--calib", half, "--no-progress")
-    assert rc == 2 and (f"--calib {half}: this calibration has a rectification_matrix but no projection_matrix: give "
-                        "both, or neither for a monocular calibration (R = identity, P = [K | 0])") in err, err
+    assert rc == 2 and f"--calib {half}: cam0: the calibration has no rectified projection_matrix" in err, err
 
 
 def test_calibration_errors_name_the_camera(sim, tmp_path, capsys):
