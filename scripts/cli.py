@@ -19,8 +19,10 @@ entry. Errors from bad input print one line ``cmax: error: ...`` and exit with s
 stereo: metric, 1/m, from the right camera of the same MVSEC file), which ``cmax evaluate`` scores
 (the monocular depth after a per-window median scale alignment);
 ``--flicker-filter [--flicker-hz HZ]`` drops flickering pixels' events first (:mod:`cmax.flicker`);
-``--rectify`` solves on events rectified with the calibration folder's maps, the dense outputs on the
-raw grid (:mod:`cmax.rectified`);
+``--calib``: Kalibr camchain cameras with equidistant, radtan or no distortion; for the monocular methods an
+entry without rectification_matrix / projection_matrix is its undistorted camera (R = I, P = [K | 0]);
+``--rectify`` solves on events rectified with the calibration folder's maps (computed from the calibration
+where the folder has none), the dense outputs on the raw grid (:mod:`cmax.rectified`);
 ``--rigid-init flow|sweep`` picks the start of the 6-DoF solve (:class:`cmax.egomotion.EgomotionConfig`);
 ``--warm-start [L]`` also starts each window from the previous one's answer, in chains of L windows
 (``EgomotionConfig.warm_chain``; :mod:`cmax.driver` runs each chain in order in one process);
@@ -149,16 +151,20 @@ def _add_solve(p: argparse.ArgumentParser) -> None:
                         "linear velocity (direction, |v| = 1) with per-patch relative inverse depth; "
                         "stereo-egomotion: the same made metric with the right camera (MVSEC input)")
     p.add_argument("--calib", default=None, metavar="DIR_or_YAML",
-                   help="rectified calibration (Kalibr camchain .yaml, or a folder holding one camchain*.yaml); "
-                        "required by the egomotion methods")
+                   help="camera calibration (Kalibr camchain .yaml, or a folder holding one camchain*.yaml; pinhole "
+                        "cameras with equidistant, radtan or no distortion); required by the egomotion methods. An "
+                        "entry without rectification_matrix / projection_matrix is, for rotation and egomotion, its "
+                        "undistorted camera (R = identity, P = [K | 0]); stereo-egomotion needs both cameras' "
+                        "rectification")
     p.add_argument("--flicker-filter", action="store_true",
                    help="drop events of pixels firing periodically (flickering lights) before solving")
     p.add_argument("--flicker-hz", type=float, default=None, metavar="HZ",
                    help="the flicker frequency for --flicker-filter (default: detected per window)")
     p.add_argument("--rectify", action="store_true",
                    help="egomotion methods: rectify the events with the calibration folder's maps "
-                        "(<scene>_{left,right}_{x,y}_map.txt) before solving, the dense outputs returned on the "
-                        "raw pixel grid (real cameras with lens distortion; the simulator's maps are the identity)")
+                        "(<scene>_{left,right}_{x,y}_map.txt; computed from the calibration, with a note, where the "
+                        "folder holds none) before solving, the dense outputs returned on the raw pixel grid (real "
+                        "cameras with lens distortion; the simulator's maps are the identity)")
     p.add_argument("--rectify-canvas", choices=("image", "covering"), default="image",
                    help="with --rectify: solve on the rectified image (default), or on a larger canvas that "
                         "holds every raw pixel's rectified point (a fisheye's periphery, whose events the "
