@@ -69,7 +69,7 @@ class FlowProtocol:
         hood_frame: "crop" (``hood_row`` counts rows of the crop) or "frame" (rows of the full frame).
         outlier: "evflownet" (``1 - count(EE < px) / (n + eps)``), "ee_gt_3" (``EE > px``) or
             "ee_gt_3_and_rel" (``EE > px and EE > rel * |gt|``).
-        outlier_px: the pixel threshold (3).
+        outlier_px: the pixel threshold (3; finite and > 0, as outlier_rel and outlier_eps are finite and >= 0).
         outlier_rel: relative threshold for "ee_gt_3_and_rel" (0.05).
         outlier_eps: added to n in the "evflownet" denominator (1e-5 in EV-FlowNet's code).
         use_gt_valid_mask: also require the GT propagation's valid mask when one is given.
@@ -116,8 +116,15 @@ class FlowProtocol:
             object.__setattr__(self, "hood_row", int(self.hood_row))
         if self.hood_frame == "crop" and self.hood_row is not None and self.crop is None:
             raise ProtocolError("hood_frame='crop' needs a crop")
-        if not self.outlier_px > 0 or not self.outlier_rel >= 0 or not self.outlier_eps >= 0:
-            raise ProtocolError("outlier_px must be > 0, outlier_rel and outlier_eps >= 0")
+        # (an infinite threshold passed "> 0": outlier_px=inf, or outlier_rel=inf, scored every window 0 % outliers,
+        # outlier_eps=inf 100 %, without a word)
+        values = {attr: float(getattr(self, attr)) for attr in ("outlier_px", "outlier_rel", "outlier_eps")}
+        bad = [f"{attr}={v!r}" for attr, v in values.items() if not np.isfinite(v)]
+        if bad:
+            raise ProtocolError(f"outlier thresholds must be finite, got {', '.join(bad)}")
+        if not values["outlier_px"] > 0 or not values["outlier_rel"] >= 0 or not values["outlier_eps"] >= 0:
+            raise ProtocolError(f"outlier_px must be > 0, outlier_rel and outlier_eps >= 0, got "
+                                f"{', '.join(f'{attr}={v!r}' for attr, v in values.items())}")
 
     def region_mask(self, sensor_size: tuple[int, int], outdoor: bool) -> np.ndarray:
         """(H, W) bool: the evaluated region of the full frame (crop, minus the hood when outdoor)."""

@@ -541,3 +541,34 @@ def test_gt_valid_mask_must_be_bool_or_zero_one():
     gv[50, 100] = 0
     assert flow_error(pred, gt, counts, p, False, gt_valid=gv)["n_pixels"] == 3
     assert flow_error(pred, gt, counts, p, False, gt_valid=gv.astype(np.float32))["n_pixels"] == 3
+
+
+def test_outlier_thresholds_must_be_finite_numbers():
+    """outlier_px=inf passed the "> 0" check and scored every window 0 % outliers (outlier_rel=inf too;
+    outlier_eps=inf 100 %); NaN, negative, bool and string thresholds are refused as well, by every way a
+    protocol is made (the constructor, get_protocol's overrides, from_dict of a metrics.json)."""
+    inf, nan = float("inf"), float("nan")
+    for kw in (dict(outlier_px=inf), dict(outlier_px=-inf), dict(outlier_rel=inf), dict(outlier_eps=inf),
+               dict(outlier_px=np.float32("inf"))):
+        (attr, value), = kw.items()
+        with pytest.raises(ProtocolError, match=rf"outlier thresholds must be finite, got {attr}=-?inf"):
+            FlowProtocol("x", **kw)
+        with pytest.raises(ProtocolError, match=rf"outlier thresholds must be finite, got {attr}="):
+            get_protocol("standard", **kw)
+        with pytest.raises(ProtocolError, match=rf"outlier thresholds must be finite, got {attr}="):
+            FlowProtocol.from_dict({**STD.to_dict(), **kw})
+    with pytest.raises(ProtocolError, match=r"outlier thresholds must be finite, got outlier_px=nan"):
+        FlowProtocol("x", outlier_px=nan)
+    for kw in (dict(outlier_px=-3.0), dict(outlier_px=0.0), dict(outlier_rel=-0.05), dict(outlier_eps=-1e-5)):
+        with pytest.raises(ProtocolError, match=r"outlier_px must be > 0, outlier_rel and outlier_eps >= 0, got "):
+            get_protocol("evflownet", **kw)
+    for bad in (True, "3", None, np.array([3.0, 3.0])):
+        with pytest.raises(ProtocolError, match=r"bad protocol override: outlier_px must be a real number"):
+            get_protocol("standard", outlier_px=bad)
+    # a finite threshold still counts EE > px (here 2 of 4 pixels have EE 4 > 3.5)
+    gt = np.zeros((2, 1, 4))
+    gt[0] = 1.0
+    pred = gt.copy()
+    pred[0, 0, :2] += 4.0
+    res = flow_error(pred, gt, np.ones((1, 4)), get_protocol("standard", outlier_px=3.5, hood_row=None), False)
+    assert res["outlier_pct"] == 50.0
