@@ -23,6 +23,7 @@ import numpy as np
 
 from cmax.events import _number, _whole_size
 from cmax.se3 import rotation_defects
+from eval._checks import real_array
 from eval.protocols import FlowProtocol
 
 __all__ = [
@@ -52,7 +53,7 @@ class MetricsError(ValueError):
 # ------------------------------------------------------------------------------------------- flow
 
 def _flow_array(name: str, a) -> np.ndarray:
-    a = np.asarray(a, dtype=np.float64)
+    a = real_array(name, a, MetricsError)  # (complex: the imaginary part dropped, bool: 0 / 1 px)
     if a.ndim != 3 or a.shape[0] != 2:
         raise MetricsError(f"{name}: expected flow of shape (2, H, W), got {a.shape}")
     return a
@@ -74,7 +75,7 @@ def event_count_image(x, y, sensor_size: tuple[int, int]) -> np.ndarray:
     if size is None:
         raise MetricsError(f"sensor_size must be positive whole numbers (height, width), got {sensor_size!r}")
     h, w = size
-    xf, yf = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
+    xf, yf = real_array("x", x, MetricsError), real_array("y", y, MetricsError)
     if xf.ndim != 1 or xf.shape != yf.shape:
         raise MetricsError(f"x and y must be 1-D arrays of one length, got {xf.shape} and {yf.shape}")
     with np.errstate(invalid="ignore"):  # (NaN coordinates fall outside the sensor, as they are ignored)
@@ -87,7 +88,7 @@ def event_count_image(x, y, sensor_size: tuple[int, int]) -> np.ndarray:
 def event_mask_image(event_count, mode: str) -> np.ndarray:
     """(H, W) bool event mask: "any" (count > 0), "uint8" (EV-FlowNet's ``uint8(count * 255 / max) > 0``)
     or "none" (all True)."""
-    count = np.asarray(event_count, dtype=np.float64)
+    count = real_array("event_count", event_count, MetricsError, allow_bool=True)  # (a bool image: events or not)
     if count.ndim != 2:
         raise MetricsError(f"event count image must be (H, W), got {count.shape}")
     if np.any(~np.isfinite(count)) or np.any(count < 0):
@@ -110,7 +111,7 @@ def flow_eval_mask(gt_px, event_count_image, protocol: FlowProtocol, outdoor: bo
     (& ``gt_valid`` when ``protocol.use_gt_valid_mask`` and it is given)."""
     gt = _flow_array("gt_px", gt_px)
     h, w = gt.shape[1:]
-    count = np.asarray(event_count_image)
+    count = real_array("event_count_image", event_count_image, MetricsError, allow_bool=True)
     if count.shape != (h, w):
         raise MetricsError(f"event count image {count.shape} does not match the flow's {(h, w)}")
     finite = np.isfinite(gt[0]) & np.isfinite(gt[1])
@@ -221,9 +222,10 @@ def depth_errors(pred_m, gt_m, event_mask, thresholds: Sequence[float] = (10.0, 
     Raises:
         MetricsError: mismatched shapes, or a non-finite prediction on a pixel that is evaluated.
     """
-    pred = np.asarray(pred_m, dtype=np.float64)
-    gt = np.asarray(gt_m, dtype=np.float64)
-    ev = np.asarray(event_mask)
+    pred = real_array("pred_m", pred_m, MetricsError)
+    gt = real_array("gt_m", gt_m, MetricsError)
+    # (a complex count's imaginary part was dropped by "> 0" with only numpy's ComplexWarning)
+    ev = real_array("event_mask", event_mask, MetricsError, allow_bool=True, dtype=None)
     if pred.ndim != 2 or pred.shape != gt.shape or ev.shape != gt.shape:
         raise MetricsError(f"depth prediction {pred.shape}, GT {gt.shape} and event mask {ev.shape} "
                            "must all be the same (H, W)")
@@ -278,7 +280,7 @@ GT_ROTATION_TOL = 1e-2
 
 
 def _poses(name: str, T) -> np.ndarray:
-    T = np.asarray(T, dtype=np.float64)
+    T = real_array(name, T, MetricsError)
     if T.shape[-2:] != (4, 4):
         raise MetricsError(f"{name}: expected (..., 4, 4) homogeneous transforms, got {T.shape}")
     if not np.all(np.isfinite(T)):
@@ -312,7 +314,7 @@ def relative_pose(T_w_c0, T_w_c1) -> np.ndarray:
 def rotation_angle_rad(R) -> np.ndarray:
     """Rotation angle theta in [0, pi] of (..., 3, 3) rotation matrices, by
     ``atan2(|vee(R - R^T)| / 2, (trace R - 1) / 2)`` (accurate for small and large angles)."""
-    R = np.asarray(R, dtype=np.float64)
+    R = real_array("R", R, MetricsError)
     if R.shape[-2:] != (3, 3):
         raise MetricsError(f"expected (..., 3, 3) rotation matrices, got {R.shape}")
     s = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
@@ -361,8 +363,8 @@ def arre_rad(R_pred, R_gt, norm: str = "angle") -> float:
 def rotation_errors_rad(R_pred, R_gt, norm: str = "angle") -> np.ndarray:
     """Each pair's ``||logm(R_pred^T R_gt)||`` in radians, (N,) (a 0-d array for one pair): the terms whose
     mean is :func:`arre_rad` (same arguments and checks)."""
-    rp = np.asarray(R_pred, dtype=np.float64)
-    rg = np.asarray(R_gt, dtype=np.float64)
+    rp = real_array("R_pred", R_pred, MetricsError)
+    rg = real_array("R_gt", R_gt, MetricsError)
     if rp.shape != rg.shape or rp.shape[-2:] != (3, 3) or rp.ndim not in (2, 3):
         raise MetricsError(f"rotations must be matching (3, 3) or (N, 3, 3), got {rp.shape} and {rg.shape}")
     _finite_nonempty(rp, rg, "rotations")
@@ -390,8 +392,8 @@ def arpe_deg(t_pred, t_gt) -> float:
 def direction_errors_deg(t_pred, t_gt) -> np.ndarray:
     """Each pair's angle between the translations in degrees, (N,) (a 0-d array for one pair): the terms
     whose mean is :func:`arpe_deg` (same arguments and checks)."""
-    a = np.asarray(t_pred, dtype=np.float64)
-    b = np.asarray(t_gt, dtype=np.float64)
+    a = real_array("t_pred", t_pred, MetricsError)
+    b = real_array("t_gt", t_gt, MetricsError)
     if a.ndim not in (1, 2) or a.shape != b.shape or a.shape[-1] != 3:  # (ndim first: a scalar's shape[-1])
         raise MetricsError(f"translations must be matching (3,) or (N, 3), got {a.shape} and {b.shape}")
     _finite_nonempty(a, b, "translations")
@@ -421,7 +423,7 @@ def pose_at(pose_ts, poses, t_s) -> np.ndarray:
     """
     from scipy.spatial.transform import Rotation, Slerp
 
-    ts = np.asarray(pose_ts, dtype=np.float64)
+    ts = real_array("pose_ts", pose_ts, MetricsError)
     T = _poses("poses", poses)
     if T.ndim != 3 or ts.shape != (T.shape[0],) or ts.shape[0] < 1:
         raise MetricsError(f"pose_ts {ts.shape} and poses {T.shape} do not match")

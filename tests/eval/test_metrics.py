@@ -572,3 +572,60 @@ def test_outlier_thresholds_must_be_finite_numbers():
     pred[0, 0, :2] += 4.0
     res = flow_error(pred, gt, np.ones((1, 4)), get_protocol("standard", outlier_px=3.5, hood_row=None), False)
     assert res["outlier_pct"] == 50.0
+
+
+def test_metrics_refuse_complex_bool_and_string_arrays_naming_the_argument():
+    """np.asarray(..., float64) took a complex flow, depth, pose, rotation or translation with only numpy's
+    ComplexWarning (the imaginary part dropped: a silently wrong score), a bool one as 0 / 1 and numeric strings
+    as numbers; a ragged list was numpy's bare ValueError. Masks and event counts may be bool."""
+    gt = np.zeros((2, 3, 4))
+    gt[0] = 1.0
+    ones = np.ones((3, 4))
+    T = np.eye(4)
+    R = np.eye(3)
+    t = np.array([1.0, 0.0, 0.0])
+    proto = get_protocol("standard", hood_row=None)
+    cases = [
+        (lambda a: endpoint_error(a, gt), gt, "pred_px"),
+        (lambda a: endpoint_error(gt, a), gt, "gt_px"),
+        (lambda a: flow_error(a, gt, ones, proto, False), gt, "pred_px"),
+        (lambda a: flow_error(gt, a, ones, proto, False), gt, "gt_px"),
+        (lambda a: flow_eval_mask(a, ones, proto, False), gt, "gt_px"),
+        (lambda a: depth_errors(a, ones, ones), ones, "pred_m"),
+        (lambda a: depth_errors(ones, a, ones), ones, "gt_m"),
+        (lambda a: relative_pose(a, T), T, "T_w_c0"),
+        (lambda a: relative_pose(T, a), T, "T_w_c1"),
+        (lambda a: pose_at([0.0, 1.0], a, 0.5), np.stack([T, T]), "poses"),
+        (lambda a: pose_at(a, np.stack([T, T]), 0.5), np.array([0.0, 1.0]), "pose_ts"),
+        (lambda a: rotation_angle_rad(a), R, "R"),
+        (lambda a: arre_rad(a, R), R, "R_pred"),
+        (lambda a: rotation_errors_rad(R, a), R, "R_gt"),
+        (lambda a: arpe_deg(a, t), t, "t_pred"),
+        (lambda a: direction_errors_deg(t, a), t, "t_gt"),
+        (lambda a: event_count_image(a, [0.0], (3, 4)), np.array([1.0]), "x"),
+        (lambda a: event_count_image([0.0], a, (3, 4)), np.array([1.0]), "y"),
+    ]
+    for fn, good, name in cases:
+        fn(good)  # (the real array is scored)
+        with pytest.raises(MetricsError, match=rf"^{name} must hold real numbers, got complex128 values \(complex: "
+                                               r"its imaginary part would be dropped\)"):
+            fn(good + 1e-3j)
+        with pytest.raises(MetricsError, match=rf"^{name} must hold real numbers, got bool values \(bool"):
+            fn(good != 0)
+        with pytest.raises(MetricsError, match=rf"^{name} must hold real numbers, got <U\d+ values \(strings"):
+            fn(good.astype(str))
+    with pytest.raises(MetricsError, match=r"^t_pred must be an array of real numbers, got a ragged list"):
+        arpe_deg([[1.0, 0.0, 0.0], [1.0, 0.0]], t)
+    with pytest.raises(MetricsError, match=r"^x must hold real numbers, got object values \(Python objects"):
+        event_count_image([0.0, None], [0.0, 1.0], (3, 4))
+    # event counts and masks may be bool (events or not), not complex or strings
+    assert flow_error(gt, gt, ones > 0, proto, False)["n_pixels"] == 12
+    assert depth_errors(ones, ones, ones > 0)[10.0]["n_pixels"] == 12
+    assert event_mask_image(ones > 0, "uint8").all()
+    for fn, name in ((lambda c: flow_error(gt, gt, c, proto, False), "event_count_image"),
+                     (lambda c: event_mask_image(c, "any"), "event_count"),
+                     (lambda c: depth_errors(ones, ones, c), "event_mask")):
+        with pytest.raises(MetricsError, match=rf"^{name} must hold real numbers \(or bools\), got complex128"):
+            fn(ones + 1j)
+        with pytest.raises(MetricsError, match=rf"^{name} must hold real numbers \(or bools\), got <U"):
+            fn(ones.astype(str))
