@@ -26,6 +26,7 @@ from collections.abc import Callable
 import numpy as np
 
 from cmax.events import _number
+from eval._checks import real_array
 
 __all__ = ["FlowGTError", "propagate_flow_gt", "sample_nearest"]
 
@@ -42,7 +43,9 @@ def sample_nearest(field: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarra
     Returns:
         Sampled values, same shape as x, dtype of ``field``.
     """
-    field, x, y = np.asarray(field), np.asarray(x), np.asarray(y)
+    # (complex positions were rounded and cast to pixel indices with only numpy's ComplexWarning)
+    field = np.asarray(field)
+    x, y = real_array("x", x, FlowGTError, dtype=None), real_array("y", y, FlowGTError, dtype=None)
     if field.ndim != 2:  # (a bare unpacking ValueError; a list an AttributeError)
         raise FlowGTError(f"field: expected shape (H, W), got {field.shape}")
     if x.shape != y.shape:  # (numpy's bare broadcast error, or an IndexError of the boolean mask)
@@ -57,7 +60,7 @@ def sample_nearest(field: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarra
 
 
 def _flow(get_flow: Callable[[int], np.ndarray], i: int, shape: tuple[int, int] | None) -> np.ndarray:
-    f = np.asarray(get_flow(i), dtype=np.float64)
+    f = real_array(f"GT flow frame {i}", get_flow(i), FlowGTError)
     if f.ndim != 3 or f.shape[0] != 2:
         raise FlowGTError(f"GT flow frame {i}: expected shape (2, H, W), got {f.shape}")
     if shape is not None and f.shape[1:] != shape:
@@ -81,7 +84,7 @@ def propagate_flow_gt(flow_dist_ts, get_flow: Callable[[int], np.ndarray], t0_s:
         FlowGTError: for an empty/inverted window or one the GT does not cover
             (``t0 < gt_ts[0]``, ``t0 >= gt_ts[-1]``, or a chained window with ``t1 > gt_ts[-1]``).
     """
-    ts = np.asarray(flow_dist_ts, dtype=np.float64)
+    ts = real_array("flow_dist_ts", flow_dist_ts, FlowGTError)
     t0 = _number(t0_s, "t0_s")
     t1 = _number(t1_s, "t1_s")
     if ts.ndim != 1 or ts.shape[0] < 2:

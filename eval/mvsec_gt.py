@@ -31,6 +31,7 @@ from cmax.atomic import atomic_path
 from cmax.events import _number
 from cmax.mvsec import kind_hint
 
+from ._checks import real_array
 from .metrics import GT_ROTATION_TOL, MetricsError, _check_rotations
 
 __all__ = [
@@ -52,7 +53,7 @@ class MvsecGTError(ValueError):
 # --------------------------------------------------------------------------------------------- writer
 
 def _as_ts(name: str, ts, n: int) -> np.ndarray:
-    ts = np.asarray(ts, dtype=np.float64)
+    ts = real_array(name, ts, MvsecGTError)
     if ts.ndim != 1 or ts.shape[0] != n:
         raise MvsecGTError(f"{name}: expected shape ({n},) to match its data, got {ts.shape}")
     if not np.all(np.isfinite(ts)):
@@ -88,7 +89,7 @@ def _rigid_problem(name: str, pose: np.ndarray) -> str | None:
 
 
 def _check_poses(name: str, pose) -> np.ndarray:
-    pose = np.asarray(pose, dtype=np.float64)
+    pose = real_array(name, pose, MvsecGTError)
     if pose.ndim != 3 or pose.shape[1:] != (4, 4):
         raise MvsecGTError(f"{name}: expected shape (P, 4, 4), got {pose.shape}")
     if not np.all(np.isfinite(pose)):
@@ -121,7 +122,7 @@ def write_mvsec_gt(path, *, depth_image_rect, depth_image_rect_ts, pose, pose_ts
         The path written.
     """
     path = Path(path)
-    depth = np.asarray(depth_image_rect)
+    depth = real_array("depth_image_rect", depth_image_rect, MvsecGTError, dtype=None)
     if depth.ndim != 3:
         raise MvsecGTError(f"depth_image_rect: expected shape (D, H, W), got {depth.shape}")
     depth = depth.astype(np.float32)
@@ -129,7 +130,7 @@ def write_mvsec_gt(path, *, depth_image_rect, depth_image_rect_ts, pose, pose_ts
     depth_ts = _as_ts("depth_image_rect_ts", depth_image_rect_ts, depth.shape[0])
     pose = _check_poses("pose", pose)
     pose_ts = _as_ts("pose_ts", pose_ts, pose.shape[0])
-    flow = np.asarray(flow_dist, dtype=np.float64)
+    flow = real_array("flow_dist", flow_dist, MvsecGTError)
     if flow.ndim != 4 or flow.shape[1] != 2:
         raise MvsecGTError(f"flow_dist: expected shape (F, 2, H, W), got {flow.shape}")
     if flow.shape[2:] != (h, w):
@@ -149,7 +150,7 @@ def write_mvsec_gt(path, *, depth_image_rect, depth_image_rect_ts, pose, pose_ts
         datasets["odometry"] = odo
         datasets["odometry_ts"] = _as_ts("odometry_ts", odometry_ts, odo.shape[0])
     if depth_image_raw is not None:
-        raw = np.asarray(depth_image_raw).astype(np.float32)
+        raw = real_array("depth_image_raw", depth_image_raw, MvsecGTError, dtype=np.float32)
         if raw.shape != depth.shape:
             raise MvsecGTError(f"depth_image_raw: shape {raw.shape} differs from depth_image_rect's "
                                f"{depth.shape}")
@@ -214,7 +215,7 @@ class MvsecGT:
 
     def _ts(self, key: str, data_key: str) -> np.ndarray:
         if key not in self._cache:
-            ts = np.asarray(self._dataset(key)[...], dtype=np.float64)
+            ts = real_array(f"{self.path}: {GT_PREFIX}/{key}", self._dataset(key)[...], MvsecGTError)
             n = self._dataset(data_key).shape[0]
             if ts.ndim != 1 or ts.shape[0] != n:
                 raise MvsecGTError(f"{self.path}: {GT_PREFIX}/{key} has shape {ts.shape}, expected ({n},) "
@@ -242,7 +243,7 @@ class MvsecGT:
         if ds.ndim != 4 or ds.shape[1] != 2:
             raise MvsecGTError(f"{self.path}: {GT_PREFIX}/flow_dist has shape {ds.shape}, expected "
                                f"(F, 2, H, W)")
-        return np.asarray(self._frame("flow_dist", i), dtype=np.float64)
+        return real_array(f"{self.path}: {GT_PREFIX}/flow_dist", self._frame("flow_dist", i), MvsecGTError)
 
     @property
     def n_flow(self) -> int:
@@ -261,7 +262,7 @@ class MvsecGT:
     def depth(self, i: int, *, raw: bool = False) -> np.ndarray:
         """(H, W) float32 depth in metres of frame i (rectified; ``raw=True`` for ``depth_image_raw``)."""
         key = "depth_image_raw" if raw else "depth_image_rect"
-        return np.asarray(self._frame(key, i), dtype=np.float32)
+        return real_array(f"{self.path}: {GT_PREFIX}/{key}", self._frame(key, i), MvsecGTError, dtype=np.float32)
 
     @property
     def n_depth(self) -> int:
@@ -290,7 +291,7 @@ class MvsecGT:
         """The poses of ``key``; an MvsecGTError naming the file and key where a finite pose is no rigid transform
         (:func:`_rigid_problem`; a pose holding NaN/inf is kept: no GT pose there, which the evaluation
         skips)."""
-        arr = np.asarray(self._dataset(key)[...], dtype=np.float64)
+        arr = real_array(f"{self.path}: {GT_PREFIX}/{key}", self._dataset(key)[...], MvsecGTError)
         if arr.ndim != 3 or arr.shape[1:] != (4, 4):
             raise MvsecGTError(f"{self.path}: {GT_PREFIX}/{key} has shape {arr.shape}, expected (P, 4, 4)")
         problem = _rigid_problem(f"{GT_PREFIX}/{key}", arr)
@@ -336,15 +337,15 @@ class FlowDistSequence:
     """
 
     def __init__(self, timestamps, x_flow_dist, y_flow_dist, *, source: str = "<arrays>") -> None:
-        ts = np.array(timestamps, dtype=np.float64)  # (a copy: setflags below made the caller's array read-only)
-        x = np.asarray(x_flow_dist)
-        y = np.asarray(y_flow_dist)
+        # (a copy: setflags below made the caller's array read-only)
+        ts = real_array(f"{source}: timestamps", timestamps, MvsecGTError).copy()
+        # (strings failed at the first flow_dist(i), numpy's bare ValueError; complex ones lost their imaginary
+        # part, bools were 0 / 1 px)
+        x = real_array(f"{source}: x_flow_dist", x_flow_dist, MvsecGTError, dtype=None)
+        y = real_array(f"{source}: y_flow_dist", y_flow_dist, MvsecGTError, dtype=None)
         if x.ndim != 3 or x.shape != y.shape:
             raise MvsecGTError(f"{source}: x_flow_dist {x.shape} and y_flow_dist {y.shape} must "
                                f"both be (F, H, W)")
-        for name, flow in (("x_flow_dist", x), ("y_flow_dist", y)):  # (strings failed at the first flow_dist(i),
-            if flow.dtype.kind not in "fiu":  # numpy's bare ValueError; complex ones lost their imaginary part)
-                raise MvsecGTError(f"{source}: {name} must hold real numbers, got {flow.dtype}")
         if ts.ndim != 1 or ts.shape[0] != x.shape[0]:
             raise MvsecGTError(f"{source}: timestamps has shape {ts.shape}, expected ({x.shape[0]},)")
         # (a NaN passed the order check alone: propagate_flow_gt served a window by the wrong interval)

@@ -220,3 +220,21 @@ def test_sample_nearest_refuses_mismatched_positions_and_a_field_that_is_no_imag
     with pytest.raises(FlowGTError, match=r"field: expected shape \(H, W\), got \(3,\)"):
         sample_nearest(np.ones(3), np.zeros(2), np.zeros(2))
     assert sample_nearest(field.tolist(), [0.0, 2.0], [1.0, 0.0]).tolist() == [3.0, 2.0]
+
+
+def test_complex_or_bool_times_flows_and_positions_are_refused():
+    """Complex GT stamps, GT flow frames or sampling positions lost their imaginary part with only numpy's
+    ComplexWarning; a bool flow frame was 0 / 1 px."""
+    ts = np.array([0.0, 0.05, 0.10])
+    flows = const_flows(2, 1.0, 0.5)
+    with pytest.raises(FlowGTError, match=r"^flow_dist_ts must hold real numbers, got complex128 values \(complex"):
+        propagate_flow_gt(ts + 0j, getter(flows), 0.0, 0.02)
+    for bad, dtype in ((flows[0] + 1e-3j, "complex128"), (flows[0] != 0, "bool")):
+        with pytest.raises(FlowGTError, match=rf"^GT flow frame 0 must hold real numbers, got {dtype} values"):
+            propagate_flow_gt(ts, lambda i, bad=bad: bad, 0.0, 0.02)
+    field = np.arange(12.0).reshape(3, 4)
+    with pytest.raises(FlowGTError, match=r"^x must hold real numbers, got complex128"):
+        sample_nearest(field, np.array([1.0 + 0.4j]), np.array([1.0]))
+    with pytest.raises(FlowGTError, match=r"^y must hold real numbers, got <U"):
+        sample_nearest(field, np.array([1.0]), np.array(["1"]))
+    assert sample_nearest(field, np.array([1], np.int32), np.array([2.0], np.float32)).tolist() == [9.0]

@@ -278,3 +278,47 @@ def test_flow_dist_sequence_leaves_the_callers_timestamps_writable():
     assert ts.flags.writeable and not seq.flow_dist_ts.flags.writeable
     ts[0] = 5.0
     assert seq.flow_dist_ts[0] == 0.0
+
+
+def test_writer_refuses_complex_bool_and_string_arrays_and_writes_nothing(tmp_path):
+    """The writer took a complex depth, pose, flow or time array with only numpy's ComplexWarning (written without
+    its imaginary part), a bool one as 0 / 1 and numeric strings as numbers."""
+    rng = np.random.default_rng(5)
+    d = sample(rng)
+    d["depth_image_raw"] = d["depth_image_rect"].copy()
+    d["odometry"], d["odometry_ts"] = d["pose"].copy(), d["pose_ts"].copy()
+    for key in ("depth_image_rect", "depth_image_rect_ts", "pose", "pose_ts", "flow_dist", "flow_dist_ts",
+                "odometry", "odometry_ts", "depth_image_raw"):
+        for bad, shown in ((d[key] + 1e-3j, r"complex\d+ values \(complex: its imaginary part would be dropped\)"),
+                           (d[key] != 0, r"bool values \(bool: it would be read as 0 / 1\)"),
+                           (d[key].astype(str), r"<U\d+ values \(strings")):
+            with pytest.raises(MvsecGTError, match=rf"^{key} must hold real numbers, got {shown}"):
+                write_mvsec_gt(tmp_path / "bad_gt.hdf5", **{**d, key: bad})
+            assert list(tmp_path.iterdir()) == []
+    write_mvsec_gt(tmp_path / "ok_gt.hdf5", **{**d, "pose_ts": np.arange(4), "flow_dist": np.zeros((5, 2, H, W), int)})
+
+
+@pytest.mark.parametrize("key", ["pose", "pose_ts", "flow_dist", "flow_dist_ts", "depth_image_rect",
+                                 "depth_image_rect_ts"])
+def test_reader_refuses_a_complex_dataset_naming_file_and_key(tmp_path, key):
+    """A GT file's complex dataset was read without its imaginary part, with only numpy's ComplexWarning."""
+    path = write_mvsec_gt(tmp_path / "x_gt.hdf5", **sample(np.random.default_rng(6)))
+    with h5py.File(path, "a") as f:
+        data = f[f"davis/left/{key}"][...]
+        del f[f"davis/left/{key}"]
+        f[f"davis/left/{key}"] = data + 1e-3j
+    with MvsecGT(path) as gt:
+        read = {"pose": gt.poses, "pose_ts": lambda: gt.pose_ts, "flow_dist": lambda: gt.flow_dist(0),
+                "flow_dist_ts": lambda: gt.flow_dist_ts, "depth_image_rect": lambda: gt.depth(0),
+                "depth_image_rect_ts": lambda: gt.depth_ts}[key]
+        with pytest.raises(MvsecGTError, match=rf"^{path}: davis/left/{key} must hold real numbers, got complex"):
+            read()
+
+
+def test_flow_dist_sequence_refuses_complex_timestamps():
+    """Complex timestamps lost their imaginary part with only numpy's ComplexWarning."""
+    ones = np.ones((2, 3, 3))
+    with pytest.raises(MvsecGTError, match=r"^<arrays>: timestamps must hold real numbers, got complex128"):
+        FlowDistSequence([0.0, 1.0 + 1j], ones, ones)
+    with pytest.raises(MvsecGTError, match=r"^<arrays>: timestamps must hold real numbers, got bool"):
+        FlowDistSequence([False, True], ones, ones)
