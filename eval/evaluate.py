@@ -333,6 +333,8 @@ class _Inputs:
                 self.gt = MvsecGT(self.gt_path)
             if not isinstance(self.gt, MvsecGT) or self.gt.has("flow_dist"):
                 self.gt_ts = np.asarray(self.gt.flow_dist_ts, dtype=np.float64)
+                if isinstance(self.gt, MvsecGT) and self.gt.n_flow:  # (a complex or string flow_dist: refused
+                    self.gt.flow_dist(0)  # here, naming the file and key, not mid-run as a bare MvsecGTError)
             else:
                 raise EvaluationError(f"{self.gt_path}: missing key davis/left/flow_dist (needed for flow)")
             gt_size = self.gt.sensor_size
@@ -451,7 +453,10 @@ class _Inputs:
         return float(self.pred.t0_s[k]), float(self.pred.t1_s[k]), i, e0, e1
 
     def gt_flow(self, t0: float, t1: float):
-        return propagate_flow_gt(self.gt_ts, self.gt.flow_dist, t0, t1)
+        try:  # (a GT flow frame the reader refuses: an error naming the file and key, not a traceback)
+            return propagate_flow_gt(self.gt_ts, self.gt.flow_dist, t0, t1)
+        except MvsecGTError as exc:
+            raise EvaluationError(str(exc)) from exc
 
     def events(self, e0: int, e1: int):
         try:

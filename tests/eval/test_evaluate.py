@@ -1092,3 +1092,30 @@ def test_a_nan_inverse_depth_is_no_estimate_not_infinitely_far(tmp_path):
         d = scored[name]["depth_details"]
         assert d["skipped"] == {} and d["per_threshold"]["30"]["n_frames"] == 16 and d["n_capped_pixels"] > 0
     assert scored["inv_zero"]["depth"]["30"] == pytest.approx(scored["depth_inf"]["depth"]["30"], rel=1e-5)
+
+
+def test_a_gt_flow_that_holds_no_real_numbers_is_an_evaluation_error(seq, tmp_path, monkeypatch):
+    """A complex flow_dist in the GT file was scored without its imaginary part (only numpy's ComplexWarning); one
+    frame of it complex, a bare MvsecGTError mid-run (a traceback of the command line): both an EvaluationError
+    naming the file and key."""
+    import h5py
+
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V)
+    with h5py.File(seq["gt"], "r+") as f:
+        flow = f["davis/left/flow_dist"][...]
+        del f["davis/left/flow_dist"]
+        f["davis/left/flow_dist"] = flow + 1e-3j
+    with pytest.raises(EvaluationError, match=r"seq_gt\.hdf5: davis/left/flow_dist must hold real numbers, got "
+                                              r"complex128 values \(complex"):
+        run(seq, pred, tmp_path / "out")
+    assert not (tmp_path / "out").exists()
+    with h5py.File(seq["gt"], "r+") as f:
+        del f["davis/left/flow_dist"]
+        f["davis/left/flow_dist"] = flow
+    # one frame met by a window complex (the first is real): a bare MvsecGTError mid-run before
+    frame = MvsecGT._frame
+    with monkeypatch.context() as m:
+        m.setattr(MvsecGT, "_frame", lambda self, key, i: frame(self, key, i) + (1e-3j if i == 5 else 0))
+        with pytest.raises(EvaluationError, match=r"seq_gt\.hdf5: davis/left/flow_dist must hold real numbers"):
+            run(seq, pred, tmp_path / "out2")
+    assert not (tmp_path / "out2" / "metrics.json").exists()
