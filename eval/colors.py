@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from eval._checks import real_array
+
 __all__ = ["color_wheel", "color_wheel_image", "flow_to_rgb"]
 
 _SEGMENTS = (("RY", 15), ("YG", 6), ("GC", 4), ("CB", 11), ("BM", 13), ("MR", 6))
@@ -52,13 +54,13 @@ def flow_to_rgb(flow, mask=None, max_flow: float | None = None, background=(0, 0
     Returns:
         (H, W, 3) uint8 RGB image.
     """
-    flow = np.asarray(flow, dtype=np.float64)
+    flow = real_array("flow", flow)  # (complex: coloured without the imaginary part; bool: 0 / 1)
     if flow.ndim != 3 or flow.shape[0] != 2:
         raise ValueError(f"flow must have shape (2, H, W), got {flow.shape}")
     h, w = flow.shape[1:]
     show = np.isfinite(flow[0]) & np.isfinite(flow[1])
     if mask is not None:
-        mask = np.asarray(mask, dtype=bool)
+        mask = real_array("mask", mask, allow_bool=True, dtype=bool)  # (a string mask: every pixel shown)
         if mask.shape != (h, w):
             raise ValueError(f"mask {mask.shape} does not match the flow's {(h, w)}")
         show &= mask

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from cmax.atomic import atomic_path
+from eval._checks import real_array
 from eval.colors import color_wheel_image, flow_to_rgb
 from eval.figures_solve import warped_event_contrast, warped_event_image
 
@@ -74,7 +75,7 @@ def save_figure_png(fig, path: str | os.PathLike, dpi: int = 110) -> Path:
 
 
 def _flow(name: str, flow, shape=None) -> np.ndarray:
-    a = np.asarray(flow, dtype=np.float64)
+    a = real_array(name, flow, FigureError)  # (complex: drawn without the imaginary part; bool: 0 / 1 px)
     if a.ndim != 3 or a.shape[0] != 2:
         raise FigureError(f"{name}: expected flow of shape (2, H, W), got {a.shape}")
     if shape is not None and a.shape[1:] != tuple(shape):
@@ -85,7 +86,7 @@ def _flow(name: str, flow, shape=None) -> np.ndarray:
 def _mask(name: str, mask, shape) -> np.ndarray | None:
     if mask is None:
         return None
-    m = np.asarray(mask)
+    m = real_array(name, mask, FigureError, allow_bool=True, dtype=None)
     if m.shape != tuple(shape):
         raise FigureError(f"{name}: shape {m.shape} differs from the flow's {tuple(shape)}")
     return m.astype(bool) if m.dtype == np.bool_ else m > 0
@@ -161,7 +162,7 @@ def save_window_figure(path: str | os.PathLike, gt_px, pred_px, event_count, eva
     gt = _flow("gt_px", gt_px)
     pred = _flow("pred_px", pred_px, gt.shape[1:])
     shape = gt.shape[1:]
-    count = np.asarray(event_count, dtype=np.float64)
+    count = real_array("event_count", event_count, FigureError, allow_bool=True)
     if count.shape != shape:
         raise FigureError(f"event_count: shape {count.shape} differs from the flow's {shape}")
     has_events = count > 0
@@ -170,6 +171,8 @@ def save_window_figure(path: str | os.PathLike, gt_px, pred_px, event_count, eva
     else:
         em = _mask("eval_mask", eval_mask, shape)
     warp = events is not None and flow_px_per_s is not None and t_ref_s is not None
+    if warp:
+        flow_px_per_s = _flow("flow_px_per_s", flow_px_per_s, shape)
     ncols = 6 if warp else 4
     h, w = shape
     fig, axes = plt.subplots(1, ncols, figsize=(2.9 * ncols, 2.9 * h / w + 0.9), squeeze=False)
@@ -200,10 +203,10 @@ def save_window_figure(path: str | os.PathLike, gt_px, pred_px, event_count, eva
     fig.colorbar(im, ax=axes[3], fraction=0.046, pad=0.02)
     if warp:
         before = warped_event_image(events, None, float(t_ref_s), shape)
-        after = warped_event_image(events, np.asarray(flow_px_per_s), float(t_ref_s), shape)
+        after = warped_event_image(events, flow_px_per_s, float(t_ref_s), shape)
         top = float(np.percentile(before[before > 0], 99)) if np.any(before > 0) else 1.0
         for ax, img, label, f in ((axes[4], before, "warped events, zero flow", None),
-                                  (axes[5], after, "warped events, predicted flow", np.asarray(flow_px_per_s))):
+                                  (axes[5], after, "warped events, predicted flow", flow_px_per_s)):
             ax.imshow(img, cmap="gray", vmin=0, vmax=max(top, 1e-9), interpolation="nearest")
             contrast = warped_event_contrast(events, f, float(t_ref_s), shape)
             ax.set_title(f"{label}\ncontrast {contrast:.3g} (Gaussian IWE)", fontsize=8)
@@ -223,11 +226,11 @@ def save_depth_figure(path: str | os.PathLike, gt_m, pred_m, event_mask, *, max_
     ``event_mask``: (H, W) bool or event counts.
     """
     plt = _pyplot()
-    gt = np.asarray(gt_m, dtype=np.float64)
-    pred = np.asarray(pred_m, dtype=np.float64)
+    gt = real_array("gt_m", gt_m, FigureError)
+    pred = real_array("pred_m", pred_m, FigureError)
     if gt.ndim != 2 or pred.shape != gt.shape:
         raise FigureError(f"gt_m and pred_m must be (H, W) of one shape, got {gt.shape} and {pred.shape}")
-    ev = _mask("event_mask", np.asarray(event_mask) > 0, gt.shape)
+    ev = _mask("event_mask", event_mask, gt.shape)
     if not max_depth_m > 0:
         raise FigureError(f"max_depth_m must be positive, got {max_depth_m}")
     with np.errstate(invalid="ignore"):
@@ -259,7 +262,7 @@ def save_depth_figure(path: str | os.PathLike, gt_m, pred_m, event_mask, *, max_
 
 
 def _positions(name: str, a) -> np.ndarray:
-    p = np.asarray(a, dtype=np.float64)
+    p = real_array(name, a, FigureError)
     if p.ndim != 2 or p.shape[1] != 3 or p.shape[0] < 1:
         raise FigureError(f"{name}: expected positions of shape (N, 3) with N >= 1, got {p.shape}")
     if not np.all(np.isfinite(p)):
@@ -286,7 +289,7 @@ def save_trajectory_figure(path: str | os.PathLike, gt_xyz, est_xyz, t_s=None, t
         t = np.arange(gt.shape[0], dtype=np.float64)
         t_label = "sample"
     else:
-        t = np.asarray(t_s, dtype=np.float64)
+        t = real_array("t_s", t_s, FigureError)
         if t.shape != (gt.shape[0],):
             raise FigureError(f"t_s: expected shape ({gt.shape[0]},), got {t.shape}")
         t = t - t[0]
@@ -316,7 +319,7 @@ def save_trajectory_figure(path: str | os.PathLike, gt_xyz, est_xyz, t_s=None, t
 
 
 def _series(name: str, a, n: int, allow_nan: bool = False) -> np.ndarray:
-    s = np.asarray(a, dtype=np.float64)
+    s = real_array(name, a, FigureError)
     if s.shape != (n,):
         raise FigureError(f"{name}: expected shape ({n},), got {s.shape}")
     if not np.all(np.isfinite(s) | (allow_nan & np.isnan(s))):
@@ -338,7 +341,7 @@ def save_egomotion_errors_figure(path: str | os.PathLike, t_s, arpe_deg, arre_ra
     and rotation in degrees (a small translation is where a window's direction is least observable).
     """
     plt = _pyplot()
-    t = np.asarray(t_s, dtype=np.float64)
+    t = real_array("t_s", t_s, FigureError)
     if t.ndim != 1 or t.size < 1 or not np.all(np.isfinite(t)):
         raise FigureError(f"t_s: expected a finite (N,) array with N >= 1, got shape {t.shape}")
     n = t.size

@@ -24,6 +24,7 @@ from cmax.events import Events
 from cmax.loss_kernels import splat
 from cmax.objectives import gaussian_iwe
 from cmax.result_file import SolveResult
+from eval._checks import real_array
 
 __all__ = ["contrast_gains", "pick_windows", "save_solve_figure", "warped_event_contrast", "warped_event_image"]
 
@@ -50,7 +51,7 @@ def _warped_points(events: Events, flow_px_per_s, t_ref_s: float, sensor_size) -
     x = events.x.astype(np.float64)
     y = events.y.astype(np.float64)
     if flow_px_per_s is not None:
-        flow = np.asarray(flow_px_per_s)
+        flow = real_array("flow_px_per_s", flow_px_per_s)  # (complex: the events moved by its real part only)
         if flow.shape != (2, h, w):
             raise ValueError(f"flow must have shape (2, {h}, {w}), got {flow.shape}")
         col = np.clip(np.rint(x).astype(np.int64), 0, w - 1)

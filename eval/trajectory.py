@@ -34,6 +34,7 @@ import numpy as np
 from cmax.result_file import read_result
 from cmax.se3 import twist_to_pose
 from cmax.stereo import NO_MOTION_DEPTH
+from eval._checks import real_array
 from eval.figures import FigureError, save_figure_png
 from eval.metrics import relative_pose
 from eval.mvsec_gt import MvsecGT
@@ -120,7 +121,7 @@ def trajectory_from_result(result_path: str | os.PathLike, gt_path: str | os.Pat
 
 
 def _xyz(name: str, a) -> np.ndarray:
-    p = np.asarray(a, dtype=np.float64)
+    p = real_array(name, a, FigureError)
     if p.ndim != 2 or p.shape[1] != 3 or p.shape[0] < 1 or not np.all(np.isfinite(p)):
         raise FigureError(f"{name}: expected finite positions of shape (N, 3) with N >= 1, got {p.shape}")
     return p
@@ -143,7 +144,7 @@ def save_trajectory_comparison_figure(path: str | os.PathLike, gt_xyz, estimates
 
     plt = _pyplot()
     gt = _xyz("gt_xyz", gt_xyz)
-    t_gt = np.arange(gt.shape[0], dtype=np.float64) if t_gt_s is None else np.asarray(t_gt_s, np.float64)
+    t_gt = np.arange(gt.shape[0], dtype=np.float64) if t_gt_s is None else real_array("t_gt_s", t_gt_s, FigureError)
     if t_gt.shape != (gt.shape[0],):
         raise FigureError(f"t_gt_s: expected shape ({gt.shape[0]},), got {t_gt.shape}")
     if not estimates:
@@ -157,7 +158,8 @@ def save_trajectory_comparison_figure(path: str | os.PathLike, gt_xyz, estimates
     summary = []
     for c, (label, (xyz, t_s)) in enumerate(estimates.items()):
         est = _xyz(f"estimates[{label!r}]", xyz)
-        t = np.arange(est.shape[0], dtype=np.float64) + t_ref if t_s is None else np.asarray(t_s, np.float64)
+        t = (np.arange(est.shape[0], dtype=np.float64) + t_ref if t_s is None
+             else real_array(f"estimates[{label!r}] times", t_s, FigureError))
         if t.shape != (est.shape[0],):
             raise FigureError(f"estimates[{label!r}]: times of shape {t.shape} for {est.shape[0]} positions")
         color = _COLORS[c % len(_COLORS)]

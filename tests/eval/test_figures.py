@@ -254,3 +254,71 @@ def test_contrast_gains_per_ok_window_and_pick_windows():
     flagged = _result_of(flows, ["no_motion"] * 4, edges[:-1], edges[1:], [0.0] * 4, [0.1] * 4, (H, W))
     assert pick_windows(flagged, 2) == [0, 3]
     assert pick_windows(_result_of(np.zeros((0, 2, H, W)), [], [], [], [], [], (H, W)), 3) == []
+
+
+def test_complex_bool_and_string_inputs_are_refused_and_nothing_is_written(tmp_path):
+    """The figures took a complex flow, depth, position or series with only numpy's ComplexWarning (drawn without
+    the imaginary part), a bool one as 0 / 1 and numeric strings as numbers; masks and event counts may be bool."""
+    gt, pred, count = flows()
+    t = np.linspace(0.0, 1.0, 3)
+    xyz = np.cumsum(np.ones((3, 3)), axis=0)
+    depth = np.full((H, W), 5.0)
+    cases = [
+        (lambda a: save_window_figure(tmp_path / "w.png", a, pred, count), gt, "gt_px"),
+        (lambda a: save_window_figure(tmp_path / "w.png", gt, a, count), pred, "pred_px"),
+        (lambda a: save_flow_figure(tmp_path / "f.png", a), gt, "flow_px"),
+        (lambda a: save_depth_figure(tmp_path / "d.png", a, depth, count), depth, "gt_m"),
+        (lambda a: save_depth_figure(tmp_path / "d.png", depth, a, count), depth, "pred_m"),
+        (lambda a: save_trajectory_figure(tmp_path / "t.png", a, xyz), xyz, "gt_xyz"),
+        (lambda a: save_trajectory_figure(tmp_path / "t.png", xyz, a), xyz, "est_xyz"),
+        (lambda a: save_trajectory_figure(tmp_path / "t.png", xyz, xyz, t_s=a), t, "t_s"),
+        (lambda a: save_egomotion_errors_figure(tmp_path / "e.png", a, t, t, t, t), t, "t_s"),
+        (lambda a: save_egomotion_errors_figure(tmp_path / "e.png", t, a, t, t, t), t, "arpe_deg"),
+        (lambda a: save_egomotion_errors_figure(tmp_path / "e.png", t, t, t, t, a), t, "gt_rotation_rad"),
+    ]
+    for fn, good, name in cases:
+        for bad, shown in ((good + 1e-3j, r"complex128 values \(complex: its imaginary part would be dropped\)"),
+                           (good != 0, r"bool values \(bool"), (good.astype(str), r"<U\d+ values")):
+            with pytest.raises(FigureError, match=rf"^{name} must hold real numbers, got {shown}"):
+                fn(bad)
+    for fn, name in ((lambda c: save_window_figure(tmp_path / "w.png", gt, pred, c), "event_count"),
+                     (lambda c: save_window_figure(tmp_path / "w.png", gt, pred, count, c), "eval_mask"),
+                     (lambda c: save_depth_figure(tmp_path / "d.png", depth, depth, c), "event_mask"),
+                     (lambda c: save_flow_figure(tmp_path / "f.png", gt, c), "mask")):
+        with pytest.raises(FigureError, match=rf"^{name} must hold real numbers \(or bools\), got complex128"):
+            fn(count + 1j)
+    assert not list(tmp_path.iterdir())  # nothing written
+    check_png(save_window_figure(tmp_path / "w.png", gt, pred, count > 0, count > 0))
+    check_png(save_depth_figure(tmp_path / "d.png", depth, depth, count > 0))
+
+
+def test_flow_to_rgb_refuses_complex_flow_and_string_masks():
+    """flow_to_rgb coloured a complex flow by its real part (numpy's ComplexWarning only), and took any string mask
+    as True (every pixel shown)."""
+    gt, _, count = flows()
+    with pytest.raises(ValueError, match=r"^flow must hold real numbers, got complex128"):
+        flow_to_rgb(gt + 1j)
+    with pytest.raises(ValueError, match=r"^mask must hold real numbers \(or bools\), got <U"):
+        flow_to_rgb(gt, mask=np.full((H, W), "False"))
+    np.testing.assert_array_equal(flow_to_rgb(gt, mask=count), flow_to_rgb(gt, mask=count > 0))
+
+
+def test_trajectory_comparison_and_warped_events_refuse_complex_inputs(tmp_path):
+    """save_trajectory_comparison_figure drew complex positions and times by their real parts, warped_event_image
+    moved events by a complex flow's real part (numpy's ComplexWarning only)."""
+    from eval.figures_solve import warped_event_image
+    from eval.trajectory import save_trajectory_comparison_figure
+
+    xyz = np.cumsum(np.ones((3, 3)), axis=0)
+    t = np.arange(3.0)
+    for kw, name in ((dict(gt_xyz=xyz + 1j), "gt_xyz"), (dict(t_gt_s=t + 1j), "t_gt_s"),
+                     (dict(estimates={"a": (xyz + 1j, t)}), r"estimates\['a'\]"),
+                     (dict(estimates={"a": (xyz, t + 1j)}), r"estimates\['a'\] times")):
+        args = {"gt_xyz": xyz, "estimates": {"a": (xyz, t)}, "t_gt_s": t, **kw}
+        with pytest.raises(FigureError, match=rf"^{name} must hold real numbers, got complex128"):
+            save_trajectory_comparison_figure(tmp_path / "c.png", **args)
+    assert not list(tmp_path.iterdir())
+    events = from_arrays(np.array([1.0, 2.0]), np.array([1.0, 1.0]), np.array([0.0, 0.01]), np.ones(2, np.int8),
+                         (H, W))
+    with pytest.raises(ValueError, match=r"^flow_px_per_s must hold real numbers, got complex128"):
+        warped_event_image(events, np.zeros((2, H, W)) + 1j, 0.0, (H, W))
