@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from cmax.atomic import write_text_atomic as _write_text_atomic
+from cmax.events import _number
 
 __all__ = [
     "DEPTH_SEQUENCES",
@@ -136,10 +137,21 @@ PUBLISHED_DEPTH: tuple[DepthRow, ...] = (
 
 # ------------------------------------------------------------------------------------- rendering
 
-def _cell(value, digits: int) -> str:
-    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+def _real(value, where: str) -> float:
+    """``value`` as a float; a TableError naming ``where`` unless it is one real number: a bool was shown as 1.00,
+    a numeric string as its number, a complex number was float()'s bare TypeError, numpy's one its real part."""
+    try:
+        return _number(value, where)
+    except TypeError as exc:
+        raise TableError(str(exc)) from None
+
+
+def _cell(value, digits: int, where: str) -> str:
+    """A figure with ``digits`` decimals; "-" for a missing (None) or non-finite one (a float32 NaN was "nan")."""
+    if value is None:
         return "-"
-    return f"{float(value):.{digits}f}"
+    v = _real(value, where)
+    return f"{v:.{digits}f}" if math.isfinite(v) else "-"
 
 
 _LATEX = {"\\": r"\textbackslash{}", "_": r"\_", "%": r"\%", "&": r"\&", "#": r"\#", "$": r"\$",
@@ -226,7 +238,8 @@ def flow_table(rows: Iterable[FlowRow], fmt: str = "markdown", include_published
             cells = [_label(r.method, r.published)]
             for seq in sequences:
                 aee, out = r.results.get((seq, int(dt)), (None, None))
-                cells += [_cell(aee, aee_digits), _cell(out, outlier_digits)]
+                where = f"{r.method}, {seq}, dt = {dt}"
+                cells += [_cell(aee, aee_digits, f"{where}: AEE"), _cell(out, outlier_digits, f"{where}: % outlier")]
                 n, total = r.coverage.get((seq, int(dt)), (0, 0))
                 if aee is not None and n < total:
                     partial.append(f"{r.method}, {seq}, dt = {dt}: {n} / {total}")
@@ -254,7 +267,7 @@ def egomotion_table(rows: Iterable[EgomotionRow], fmt: str = "markdown", include
         cells = [_label(r.method, r.published)]
         for seq in sequences:
             arpe, arre = r.results.get(seq, (None, None))
-            cells += [_cell(arpe, 2), _cell(arre, 5)]
+            cells += [_cell(arpe, 2, f"{r.method}, {seq}: ARPE"), _cell(arre, 5, f"{r.method}, {seq}: ARRE")]
             n, total = r.coverage.get(seq, (0, 0))
             if (arpe is not None or arre is not None) and n < total:
                 partial.append(f"{r.method}, {seq}: {n} / {total}")
@@ -279,7 +292,7 @@ def depth_table(rows: Iterable[DepthRow], fmt: str = "markdown", include_publish
         cells = [_label(r.method, r.published)]
         for seq in sequences:
             by_thr = r.results.get(seq, {})
-            cells += [_cell(by_thr.get(c), 2) for c in thresholds]
+            cells += [_cell(by_thr.get(c), 2, f"{r.method}, {seq}: depth error at {c} m") for c in thresholds]
             left_out = {c: n for c, n in r.skipped.get(seq, {}).items() if n and c in thresholds}
             if left_out:
                 partial.append(f"{r.method}, {seq}: " + ", ".join(f"{n} at {c} m" for c, n in sorted(left_out.items())))
@@ -381,7 +394,7 @@ def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Resu
             if "sequence_metrics" in data:
                 if "dt" not in data:
                     raise TableError(f"{path}: missing key 'dt'")
-                dt = int(data["dt"])
+                dt = _number(data["dt"], "dt", integer=True)  # (int() read 1.5 frames, or "1")
                 m = data["sequence_metrics"]
                 for key in ("aee", "outlier_pct"):
                     if key not in m:
@@ -396,7 +409,8 @@ def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Resu
                 row = flow.setdefault(method, FlowRow(method, protocol=proto))
                 if row.protocol != proto and not allow_mixed_protocols:
                     raise TableError(f"{path}: method {method} mixes protocols {row.protocol!r} and {proto!r}")
-                row.results[(seq, dt)] = (float(m["aee"]), float(m["outlier_pct"]))
+                row.results[(seq, dt)] = (_real(m["aee"], f"{path}: sequence_metrics/aee"),
+                                          _real(m["outlier_pct"], f"{path}: sequence_metrics/outlier_pct"))
                 if "n_windows" in m and "n_windows_total" in m:
                     row.coverage[(seq, dt)] = (int(m["n_windows"]), int(m["n_windows_total"]))
             # a rotation-only result (no linear velocity) gives its row an ARRE and no ARPE
@@ -408,7 +422,9 @@ def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Resu
                     raise TableError(f"{path}: egomotion of {method} / {seq} already given by {seen[key]}{_RENAME}")
                 seen[key] = path
                 row_e = ego.setdefault(method, EgomotionRow(method, arre_norm=e.get("arre_norm")))
-                row_e.results[seq] = (None if rotation_only else float(e["arpe_deg"]), float(e["arre_rad"]))
+                name = "rotation" if rotation_only else "egomotion"
+                row_e.results[seq] = (None if rotation_only else _real(e["arpe_deg"], f"{path}: {name}/arpe_deg"),
+                                      _real(e["arre_rad"], f"{path}: {name}/arre_rad"))
                 total = _windows_evaluated(data)
                 if "n_windows" in e and total is not None:
                     # the ARPE of a cell may be over fewer windows than its ARRE (those with a translation)
@@ -422,7 +438,7 @@ def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Resu
                 seen[key] = path
                 row_d = depth.setdefault(method, DepthRow(method))
                 # (null: no frame scored at that threshold, as cmax evaluate writes a NaN; shown as "-")
-                row_d.results[seq] = {int(float(c)): float("nan") if v is None else float(v)
+                row_d.results[seq] = {int(float(c)): float("nan") if v is None else _real(v, f"{path}: depth/{c}")
                                       for c, v in data["depth"].items()}
                 skipped = (data.get("depth_details") or {}).get("skipped") or {}
                 row_d.skipped[seq] = {int(k[len("nonfinite_prediction_"):-1]): int(n) for k, n in skipped.items()

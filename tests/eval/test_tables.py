@@ -194,7 +194,7 @@ def test_bad_field_types_are_table_errors(tmp_path):
     folder.mkdir()
     (folder / "metrics.json").write_text(json.dumps(
         {"method": "m", "sequence": "s", "dt": 1, "sequence_metrics": {"aee": None, "outlier_pct": 1.0}}))
-    with pytest.raises(TableError, match="bad or missing field"):
+    with pytest.raises(TableError, match=r"metrics\.json: sequence_metrics/aee must be a real number, got None"):
         load_results([folder])
     (folder / "metrics.json").write_text(json.dumps(
         {"method": "m", "sequence": "s", "egomotion": {"arpe_deg": 1.0}}))
@@ -225,3 +225,37 @@ def test_partial_coverage_is_stated(tmp_path):
     # every window scored: no note
     assert "part of the windows" not in (flow_table(res.flow[:1])
                                          + egomotion_table(res.egomotion[:1], sequences=("indoor_flying1",)))
+
+
+def test_table_cells_that_are_no_real_number_are_refused_naming_the_cell():
+    """A bool figure was shown as 1.00, a numeric string as its number, a complex one was float()'s bare TypeError
+    (numpy's complex its real part, with a ComplexWarning), and a float32 NaN was shown as "nan", not "-"."""
+    import numpy as np
+
+    for bad, shown in ((True, r"True \(bool\)"), ("0.5", r"'0.5' \(str\)"), (0.5 + 1j, r"\(0\.5\+1j\) \(complex\)"),
+                       (np.complex128(0.5), r"np\.complex128\(0\.5\+0j\) \(complex128\)")):
+        with pytest.raises(TableError, match=rf"^ours, outdoor_day1, dt = 1: AEE must be a real number, got {shown}"):
+            flow_table([FlowRow("ours", {("outdoor_day1", 1): (bad, 1.0)})])
+        with pytest.raises(TableError, match=rf"^ours, outdoor_day1: ARRE must be a real number, got {shown}"):
+            egomotion_table([EgomotionRow("ours", {"outdoor_day1": (1.0, bad)})])
+        with pytest.raises(TableError, match=rf"^ours, outdoor_day1: depth error at 20 m must be a real number, got "
+                                             rf"{shown}"):
+            depth_table([DepthRow("ours", {"outdoor_day1": {10: 1.0, 20: bad, 30: 1.0}})])
+    text = flow_table([FlowRow("ours", {("outdoor_day1", 1): (np.float32("nan"), np.float32(2.25))})])
+    assert "| dt = 1 frame | ours | - | 2.2 | - | - |" in text
+    text = depth_table([DepthRow("ours", {"outdoor_day1": {10: np.float32("inf"), 20: np.int64(3), 30: 4.0}})])
+    assert "| ours | - | 3.00 | 4.00 |" in text
+
+
+def test_metrics_json_figures_and_dt_of_the_wrong_kind_are_refused(tmp_path):
+    """load_results read a bool or string figure as a number (true as 1.00) and truncated dt 1.5 to 1."""
+    for i, (entry, message) in enumerate((
+            (flow_entry("indoor_flying1", 1, True, 0.1), r"sequence_metrics/aee must be a real number, got True"),
+            (flow_entry("indoor_flying1", 1, 0.6, "0.1"), r"sequence_metrics/outlier_pct must be a real number"),
+            (flow_entry("indoor_flying1", 1.5, 0.6, 0.1), r"dt must be an integer, got 1\.5"),
+            (dict(flow_entry("indoor_flying1", 1, 0.6, 0.1), egomotion={"arpe_deg": "9", "arre_rad": 0.01}),
+             r"egomotion/arpe_deg must be a real number, got '9'"),
+            (dict(flow_entry("indoor_flying1", 1, 0.6, 0.1), depth={"10": False}), r"depth/10 must be a real number"))):
+        write(tmp_path / str(i), **entry)
+        with pytest.raises(TableError, match=message):
+            load_results([tmp_path / str(i)])
