@@ -34,3 +34,11 @@ def real_array(name: str, a, error: type[Exception] = ValueError, *, allow_bool:
                     f"values{_WHY.get(raw.dtype.kind, '')}")
     return raw if dtype is None else raw.astype(dtype, copy=False)
 
+
+
+def flag(name: str, value, error: type[Exception] = TypeError) -> bool:
+    """``value`` as a Python bool; ``error`` naming ``name`` unless it is True or False (a numpy bool too):
+    ``if value:`` took any truthy value as True, the string "no" or "False" among them."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise error(f"{name} must be True or False, got {value!r} ({type(value).__name__})")
+    return bool(value)

@@ -135,6 +135,7 @@ from cmax.mvsec import MvsecData, MvsecFormatError
 from cmax.result_file import ResultFileError, inverse_depth_is_metric, read_result, read_window_flow
 from cmax.se3 import twist_to_pose
 from cmax.stereo import NO_MOTION_DEPTH
+from eval._checks import flag
 from eval.flow_gt import FlowGTError, propagate_flow_gt
 from eval.metrics import (
     MetricsError,
@@ -1108,6 +1109,9 @@ def evaluate_flow(data_path, gt_path, pred_path, dt: int, protocol: str | FlowPr
     """
     if out_dir is None:
         raise EvaluationError("out_dir is required")
+    # (a truthy string was taken as True: overwrite="no" replaced an earlier evaluation, resume="no" resumed)
+    resume, progress, check_names, overwrite = (flag(name, value, EvaluationError) for name, value in (
+        ("resume", resume), ("progress", progress), ("check_names", check_names), ("overwrite", overwrite)))
     if isinstance(dt, bool) or not isinstance(dt, (int, np.integer)) or dt < 1:
         raise EvaluationError(f"dt must be a positive number of frames, got {dt!r}")
     dt = int(dt)

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from cmax.atomic import atomic_path
-from eval._checks import real_array
+from eval._checks import flag, real_array
 from eval.colors import color_wheel_image, flow_to_rgb
 from eval.figures_solve import warped_event_contrast, warped_event_image
 
@@ -115,6 +115,7 @@ def flow_panel(ax, flow_px, mask=None, max_flow: float | None = None, title: str
     """
     flow = _flow("flow_px", flow_px)
     m = _mask("mask", mask, flow.shape[1:])
+    wheel = flag("wheel", wheel, FigureError)
     if max_flow is None:
         shown = np.isfinite(flow).all(0) if m is None else (m & np.isfinite(flow).all(0))
         mag = np.hypot(flow[0], flow[1])[shown]

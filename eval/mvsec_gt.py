@@ -31,7 +31,7 @@ from cmax.atomic import atomic_path
 from cmax.events import _number
 from cmax.mvsec import kind_hint
 
-from ._checks import real_array
+from ._checks import flag, real_array
 from .metrics import GT_ROTATION_TOL, MetricsError, _check_rotations
 
 __all__ = [
@@ -261,7 +261,7 @@ class MvsecGT:
 
     def depth(self, i: int, *, raw: bool = False) -> np.ndarray:
         """(H, W) float32 depth in metres of frame i (rectified; ``raw=True`` for ``depth_image_raw``)."""
-        key = "depth_image_raw" if raw else "depth_image_rect"
+        key = "depth_image_raw" if flag("raw", raw, MvsecGTError) else "depth_image_rect"  # ("no": the raw grid)
         return real_array(f"{self.path}: {GT_PREFIX}/{key}", self._frame(key, i), MvsecGTError, dtype=np.float32)
 
     @property

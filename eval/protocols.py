@@ -33,6 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cmax.events import _number
+from eval._checks import flag
 
 __all__ = [
     "EVALUATED_SECTIONS",
@@ -96,9 +97,8 @@ class FlowProtocol:
         # outlier_px True as 1 px, use_gt_valid_mask "no" as true)
         for attr in ("outlier_px", "outlier_rel", "outlier_eps"):
             _number(getattr(self, attr), attr)
-        if not isinstance(self.use_gt_valid_mask, (bool, np.bool_)):
-            raise ProtocolError(f"use_gt_valid_mask must be True or False, got {self.use_gt_valid_mask!r}")
-        object.__setattr__(self, "use_gt_valid_mask", bool(self.use_gt_valid_mask))  # (numpy's bool: no JSON)
+        object.__setattr__(self, "use_gt_valid_mask",  # (numpy's bool: no JSON)
+                           flag("use_gt_valid_mask", self.use_gt_valid_mask, ProtocolError))
         if self.crop is not None:
             if isinstance(self.crop, (str, bytes)) or np.ndim(self.crop) != 1:
                 raise ProtocolError(f"crop must be (y0, x0, height, width), got {self.crop!r}")
@@ -128,6 +128,7 @@ class FlowProtocol:
 
     def region_mask(self, sensor_size: tuple[int, int], outdoor: bool) -> np.ndarray:
         """(H, W) bool: the evaluated region of the full frame (crop, minus the hood when outdoor)."""
+        outdoor = flag("outdoor", outdoor, ProtocolError)  # (the string "no" dropped the car hood's rows)
         h, w = int(sensor_size[0]), int(sensor_size[1])
         mask = np.zeros((h, w), dtype=bool)
         if self.crop is None:

@@ -30,6 +30,7 @@ from pathlib import Path
 
 from cmax.atomic import write_text_atomic as _write_text_atomic
 from cmax.events import _number
+from eval._checks import flag
 
 __all__ = [
     "DEPTH_SEQUENCES",
@@ -163,7 +164,7 @@ def _latex_escape(text: str) -> str:
 
 
 def _label(method: str, published: bool) -> str:
-    return f"{method} (published)" if published else method
+    return f"{method} (published)" if flag(f"{method}: published", published, TableError) else method
 
 
 def _render(groups: list[tuple[str, int]], subs: list[str], blocks: list[tuple[str | None, list[list[str]]]],
@@ -226,7 +227,7 @@ def flow_table(rows: Iterable[FlowRow], fmt: str = "markdown", include_published
         sequences, dts: columns and row blocks. Missing figures are shown as "-"; a method without
             any figure for a dt has no row in that block.
     """
-    rows = list(rows) + (list(PUBLISHED_FLOW) if include_published else [])
+    rows = list(rows) + (list(PUBLISHED_FLOW) if flag("include_published", include_published, TableError) else [])
     protocols = sorted({r.protocol for r in rows if r.protocol})
     blocks = []
     partial: list[str] = []
@@ -260,7 +261,8 @@ def flow_table(rows: Iterable[FlowRow], fmt: str = "markdown", include_published
 def egomotion_table(rows: Iterable[EgomotionRow], fmt: str = "markdown", include_published: bool = False, *,
                     sequences: Sequence[str] = EGOMOTION_SEQUENCES) -> str:
     """ARPE (deg) and ARRE (rad) per sequence, a row per method; ARRE norms are stated in the caption."""
-    rows = list(rows) + (list(PUBLISHED_EGOMOTION) if include_published else [])
+    rows = list(rows) + (list(PUBLISHED_EGOMOTION) if flag("include_published", include_published, TableError)
+                         else [])
     body = []
     partial: list[str] = []
     for r in rows:
@@ -286,7 +288,7 @@ def depth_table(rows: Iterable[DepthRow], fmt: str = "markdown", include_publish
                 sequences: Sequence[str] = DEPTH_SEQUENCES,
                 thresholds: Sequence[int] = DEPTH_THRESHOLDS) -> str:
     """Mean depth error (m) at each threshold per sequence, a row per method."""
-    rows = list(rows) + (list(PUBLISHED_DEPTH) if include_published else [])
+    rows = list(rows) + (list(PUBLISHED_DEPTH) if flag("include_published", include_published, TableError) else [])
     body, partial = [], []
     for r in rows:
         cells = [_label(r.method, r.published)]
@@ -361,6 +363,7 @@ def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Resu
             ``format_version`` than :func:`eval.evaluate.evaluate_flow` writes, a missing field, the same
             (method, sequence, dt) twice, or flow results under different protocols (unless allowed).
     """
+    allow_mixed_protocols = flag("allow_mixed_protocols", allow_mixed_protocols, TableError)  # ("no" allowed them)
     files: list[Path] = []
     for d in dirs:
         d = Path(d)
@@ -467,6 +470,7 @@ def results_tables(res: Results, fmt: str = "markdown", include_published: bool 
     paper's columns or, given ``sequences`` (e.g. simulated ones), those sequences as the columns of
     all three (``cmax tables --sequences``, the demo's tables)."""
     cols = {} if sequences is None else {"sequences": tuple(sequences)}
+    include_published = flag("include_published", include_published, TableError)
     parts = []
     if res.flow or include_published:
         parts.append(flow_table(res.flow, fmt, include_published, **cols))

@@ -34,7 +34,7 @@ import numpy as np
 from cmax.result_file import read_result
 from cmax.se3 import twist_to_pose
 from cmax.stereo import NO_MOTION_DEPTH
-from eval._checks import real_array
+from eval._checks import flag, real_array
 from eval.figures import FigureError, save_figure_png
 from eval.metrics import relative_pose
 from eval.mvsec_gt import MvsecGT
@@ -63,6 +63,7 @@ def trajectory_from_result(result_path: str | os.PathLike, gt_path: str | os.Pat
 
     if scale not in _SCALES:
         raise ValueError(f"scale must be one of {_SCALES}, got {scale!r}")
+    check_names = flag("check_names", check_names, ValueError)  # (the string "no" checked them, "" did not)
     res = read_result(result_path, load_flow=False)
     problem = sequence_name_mismatch({"GT": gt_path}, res.attrs, "cmax trajectory --no-name-check") \
         if check_names else None

@@ -1119,3 +1119,14 @@ def test_a_gt_flow_that_holds_no_real_numbers_is_an_evaluation_error(seq, tmp_pa
         with pytest.raises(EvaluationError, match=r"seq_gt\.hdf5: davis/left/flow_dist must hold real numbers"):
             run(seq, pred, tmp_path / "out2")
     assert not (tmp_path / "out2" / "metrics.json").exists()
+
+
+@pytest.mark.parametrize("name", ["resume", "progress", "check_names", "overwrite"])
+def test_bool_settings_of_evaluate_flow_must_be_bools(seq, tmp_path, name):
+    """A truthy string was taken as True: overwrite="no" replaced an earlier evaluation of other inputs,
+    resume="no" resumed one; refused before any file is read or written."""
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V)
+    for bad in ("no", "False", 1, None):
+        with pytest.raises(EvaluationError, match=rf"^{name} must be True or False, got {bad!r}"):
+            run(seq, pred, tmp_path / "out", **{name: bad})
+    assert not (tmp_path / "out").exists()

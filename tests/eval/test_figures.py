@@ -322,3 +322,16 @@ def test_trajectory_comparison_and_warped_events_refuse_complex_inputs(tmp_path)
                          (H, W))
     with pytest.raises(ValueError, match=r"^flow_px_per_s must hold real numbers, got complex128"):
         warped_event_image(events, np.zeros((2, H, W)) + 1j, 0.0, (H, W))
+
+
+def test_flow_panel_wheel_must_be_a_bool():
+    """wheel="no" drew the colour-wheel inset."""
+    gt, _, _ = flows()
+    fig, ax = plt.subplots()
+    try:
+        with pytest.raises(FigureError, match=r"^wheel must be True or False, got 'no'"):
+            flow_panel(ax, gt, wheel="no")
+        flow_panel(ax, gt, wheel=False)
+        assert not ax.child_axes
+    finally:
+        plt.close(fig)

@@ -1,6 +1,7 @@
 """Flow/depth/egomotion metrics and the named protocols, against hand-computed cases."""
 
 import dataclasses
+import re
 
 import numpy as np
 import pytest
@@ -629,3 +630,16 @@ def test_metrics_refuse_complex_bool_and_string_arrays_naming_the_argument():
             fn(ones + 1j)
         with pytest.raises(MetricsError, match=rf"^{name} must hold real numbers \(or bools\), got <U"):
             fn(ones.astype(str))
+
+
+def test_outdoor_must_be_a_bool():
+    """flow_error / flow_eval_mask / region_mask took outdoor="no" as true: the car hood's rows were dropped."""
+    gt = np.ones((2, 200, 4))
+    ones = np.ones((200, 4))
+    for bad in ("no", "", 1, None, np.array([True])):
+        with pytest.raises(ProtocolError, match=rf"^outdoor must be True or False, got {re.escape(repr(bad))}"):
+            flow_error(gt, gt, ones, STD, bad)
+        with pytest.raises(ProtocolError, match=r"^outdoor must be True or False"):
+            STD.region_mask((200, 4), bad)
+    assert flow_error(gt, gt, ones, STD, np.bool_(True))["n_pixels"] == 193 * 4
+    assert flow_eval_mask(gt, ones, STD, False).sum() == 200 * 4

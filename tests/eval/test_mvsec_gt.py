@@ -322,3 +322,13 @@ def test_flow_dist_sequence_refuses_complex_timestamps():
         FlowDistSequence([0.0, 1.0 + 1j], ones, ones)
     with pytest.raises(MvsecGTError, match=r"^<arrays>: timestamps must hold real numbers, got bool"):
         FlowDistSequence([False, True], ones, ones)
+
+
+def test_depth_raw_must_be_a_bool(tmp_path):
+    """depth(i, raw="no") read the raw grid's depth_image_raw."""
+    d = sample(np.random.default_rng(7))
+    path = write_mvsec_gt(tmp_path / "x_gt.hdf5", **d, depth_image_raw=d["depth_image_rect"] + 1.0)
+    with MvsecGT(path) as gt:
+        with pytest.raises(MvsecGTError, match=r"^raw must be True or False, got 'no' \(str\)"):
+            gt.depth(0, raw="no")
+        np.testing.assert_array_equal(gt.depth(0, raw=np.bool_(False)), d["depth_image_rect"][0])

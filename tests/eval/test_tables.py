@@ -9,6 +9,7 @@ from eval.tables import (
     DepthRow,
     EgomotionRow,
     FlowRow,
+    Results,
     TableError,
     depth_table,
     egomotion_table,
@@ -259,3 +260,21 @@ def test_metrics_json_figures_and_dt_of_the_wrong_kind_are_refused(tmp_path):
         write(tmp_path / str(i), **entry)
         with pytest.raises(TableError, match=message):
             load_results([tmp_path / str(i)])
+
+
+def test_bool_settings_must_be_bools(tmp_path):
+    """include_published="no" appended the published rows, allow_mixed_protocols="no" allowed mixed protocols and
+    a row's published="no" marked it "(published)"."""
+    for fn in (flow_table, egomotion_table, depth_table):
+        with pytest.raises(TableError, match=r"^include_published must be True or False, got 'no' \(str\)"):
+            fn([], include_published="no")
+    with pytest.raises(TableError, match=r"^include_published must be True or False, got 0 \(int\)"):
+        results_tables(Results([], [], []), include_published=0)
+    with pytest.raises(TableError, match=r"^ours: published must be True or False, got 'no'"):
+        flow_table([FlowRow("ours", {("outdoor_day1", 1): (1.0, 2.0)}, published="no")])
+    write(tmp_path / "a", **flow_entry("indoor_flying1", 1, 0.6, 0.1))
+    with pytest.raises(TableError, match=r"^allow_mixed_protocols must be True or False, got 'no'"):
+        load_results([tmp_path / "a"], allow_mixed_protocols="no")
+    with pytest.raises(TableError, match=r"^include_published must be True or False, got 'yes'"):
+        tables_from_dirs([tmp_path / "a"], include_published="yes")
+    assert "(published)" not in tables_from_dirs([tmp_path / "a"], include_published=False)

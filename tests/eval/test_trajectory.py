@@ -234,3 +234,10 @@ def test_a_gt_pose_whose_rotation_is_no_rotation_is_named(tmp_path, capsys):
     out = tmp_path / "t.png"
     assert main(["trajectory", "--gt", str(small["gt"]), "--pred", str(pred), "--out", str(out)]) == 2
     assert "davis/left/pose[5]" in capsys.readouterr().err and not out.exists()
+
+
+def test_check_names_must_be_a_bool(tmp_path):
+    """check_names="no" checked the names (and "" did not): any non-bool is refused before the files are read."""
+    for bad in ("no", "", 0, None):
+        with pytest.raises(ValueError, match=r"^check_names must be True or False, got "):
+            trajectory_from_result(tmp_path / "missing.h5", tmp_path / "missing_gt.hdf5", check_names=bad)
