@@ -130,7 +130,7 @@ from tqdm import tqdm
 
 from cmax import interrupts
 from cmax.atomic import DISK_FULL, sweep_once, temp_prefix, write_text_atomic
-from cmax.events import EventsError
+from cmax.events import EventsError, _number
 from cmax.mvsec import MvsecData, MvsecFormatError
 from cmax.result_file import ResultFileError, inverse_depth_is_metric, read_result, read_window_flow
 from cmax.se3 import twist_to_pose
@@ -1117,6 +1117,18 @@ def evaluate_flow(data_path, gt_path, pred_path, dt: int, protocol: str | FlowPr
     dt = int(dt)
     if section not in ("auto", "all"):
         raise EvaluationError(f"section must be 'auto' or 'all', got {section!r}")
+    # (a string figures count failed after every window was scored, 2.5 in numpy's linspace, True drew one; a
+    # string time_tol_s was a bare TypeError of the frame matching, a NaN or negative one refused every window as
+    # "starts at no grayscale frame time")
+    try:
+        figures = _number(figures, "figures", integer=True)
+        time_tol_s = _number(time_tol_s, "time_tol_s")
+    except TypeError as exc:
+        raise EvaluationError(str(exc)) from None
+    if figures < 0:
+        raise EvaluationError(f"figures must be >= 0, got {figures}")
+    if not (math.isfinite(time_tol_s) and time_tol_s >= 0):
+        raise EvaluationError(f"time_tol_s must be a finite number of seconds >= 0, got {time_tol_s}")
     if isinstance(protocol, str):
         try:
             protocol = get_protocol(protocol)

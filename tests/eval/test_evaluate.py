@@ -1130,3 +1130,22 @@ def test_bool_settings_of_evaluate_flow_must_be_bools(seq, tmp_path, name):
         with pytest.raises(EvaluationError, match=rf"^{name} must be True or False, got {bad!r}"):
             run(seq, pred, tmp_path / "out", **{name: bad})
     assert not (tmp_path / "out").exists()
+
+
+def test_figures_and_time_tol_s_must_be_numbers_of_their_kind(seq, tmp_path):
+    """figures="3" failed only after every window was scored (a bare TypeError), 2.5 in numpy's linspace and True
+    drew one figure; time_tol_s="1e-6" was a bare TypeError of the frame matching, NaN or a negative one refused
+    every window as starting at no frame time. All refused before any file is read."""
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V)
+    for kw, message in ((dict(figures="3"), r"figures must be an integer, got '3' \(str\)"),
+                        (dict(figures=2.5), r"figures must be an integer, got 2\.5"),
+                        (dict(figures=True), r"figures must be an integer, got True"),
+                        (dict(figures=-1), r"figures must be >= 0, got -1"),
+                        (dict(time_tol_s="1e-6"), r"time_tol_s must be a real number, got '1e-6'"),
+                        (dict(time_tol_s=float("nan")), r"time_tol_s must be a finite number of seconds >= 0, got nan"),
+                        (dict(time_tol_s=-1e-6), r"time_tol_s must be a finite number of seconds >= 0")):
+        with pytest.raises(EvaluationError, match=rf"^{message}"):
+            run(seq, pred, tmp_path / "out", **kw)
+    assert not (tmp_path / "out").exists()
+    m = run(seq, pred, tmp_path / "out", figures=np.int64(1), time_tol_s=np.float32(1e-5))
+    assert len([f for f in m["figures"] if "window_" in f]) == 1
