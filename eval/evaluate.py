@@ -135,7 +135,7 @@ from cmax.mvsec import MvsecData, MvsecFormatError
 from cmax.result_file import ResultFileError, inverse_depth_is_metric, read_result, read_window_flow
 from cmax.se3 import twist_to_pose
 from cmax.stereo import NO_MOTION_DEPTH
-from eval._checks import flag
+from eval._checks import flag, real_array
 from eval.flow_gt import FlowGTError, propagate_flow_gt
 from eval.metrics import (
     MetricsError,
@@ -273,9 +273,14 @@ def match_frame_windows(frame_ts, t0_s, t1_s, dt: int, tol_s: float = 1e-6) -> t
         frames: (K,) int64 frame index of each window start (-1 where the start is no frame time);
         problems: one message per window that does not match (empty when all match).
     """
-    ts = np.asarray(frame_ts, dtype=np.float64)
-    t0 = np.asarray(t0_s, dtype=np.float64)
-    t1 = np.asarray(t1_s, dtype=np.float64)
+    # (complex times lost their imaginary part or were float()'s bare TypeError, a string tol_s numpy's bare
+    # UFuncTypeError)
+    ts, t0, t1 = (real_array(name, a, EvaluationError) for name, a in (("frame_ts", frame_ts), ("t0_s", t0_s),
+                                                                       ("t1_s", t1_s)))
+    try:
+        tol_s = _number(tol_s, "tol_s")
+    except TypeError as exc:
+        raise EvaluationError(str(exc)) from None
 
     def nearest(t: np.ndarray) -> np.ndarray:
         if ts.size == 0:

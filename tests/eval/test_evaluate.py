@@ -1149,3 +1149,17 @@ def test_figures_and_time_tol_s_must_be_numbers_of_their_kind(seq, tmp_path):
     assert not (tmp_path / "out").exists()
     m = run(seq, pred, tmp_path / "out", figures=np.int64(1), time_tol_s=np.float32(1e-5))
     assert len([f for f in m["figures"] if "window_" in f]) == 1
+
+
+def test_match_frame_windows_refuses_complex_times_and_a_tolerance_that_is_no_number():
+    """Complex window times were float()'s bare TypeError (complex frame times lost their imaginary part), a string
+    tolerance numpy's bare UFuncTypeError."""
+    for kw, message in ((dict(frame_ts=[0.0 + 1j, 1.0]), r"frame_ts must hold real numbers, got complex128"),
+                        (dict(t0_s=[0.0 + 1j]), r"t0_s must hold real numbers, got complex128"),
+                        (dict(t1_s=[True]), r"t1_s must hold real numbers, got bool"),
+                        (dict(tol_s="1e-6"), r"tol_s must be a real number, got '1e-6'")):
+        args = {"frame_ts": [0.0, 1.0], "t0_s": [0.0], "t1_s": [1.0], "dt": 1, **kw}
+        with pytest.raises(EvaluationError, match=rf"^{message}"):
+            match_frame_windows(**args)
+    frames, problems = match_frame_windows([0, 1], [0], [1], 1)
+    assert frames.tolist() == [0] and problems == []
