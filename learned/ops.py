@@ -367,6 +367,12 @@ def _as_offsets(offsets, n: int, device) -> Tensor:
     return given.to(torch.int64)
 
 
+def _check_num_threads(num_threads) -> None:
+    """ValueError unless ``num_threads`` is None or an integer >= 1 (not a bool, nor 2.5)."""
+    if num_threads is not None and not is_count(num_threads, 1):
+        raise ValueError(f"num_threads must be None or a positive integer, got {num_threads!r}")
+
+
 def batched_timestamp_loss_op(x: Tensor, y: Tensor, tau: Tensor, pol: Tensor, u: Tensor, v: Tensor,
                               offsets: Tensor | Sequence[int] | None, height: int, width: int,
                               tau_refs: Sequence[float] = (0.0, 1.0), eps: float = 1e-9,
@@ -392,9 +398,7 @@ def batched_timestamp_loss_op(x: Tensor, y: Tensor, tau: Tensor, pol: Tensor, u:
     offs = _as_offsets(offsets, x.shape[0] if isinstance(x, Tensor) and x.dim() == 1 else 0,
                        u.device if isinstance(u, Tensor) else "cpu")  # (a 0-d x is refused by the checks next)
     _check_inputs(x, y, tau, pol, u, v, offs, height, width, tau_refs, eps)
-    if num_threads is not None and (isinstance(num_threads, bool) or not isinstance(num_threads, int | np.integer)
-                                    or num_threads < 1):
-        raise ValueError(f"num_threads must be None or a positive integer, got {num_threads!r}")
+    _check_num_threads(num_threads)
     threads = 0 if num_threads is None else num_threads  # 0: the op reads torch's count when it runs
     want_grad = torch.is_grad_enabled() and (u.requires_grad or v.requires_grad)
     losses, _, _ = _timestamp_loss_raw(x, y, tau, pol, u, v, offs, int(height), int(width),
@@ -425,6 +429,7 @@ class NumbaTimestampLoss(torch.nn.Module):
         if reduction not in _REDUCTIONS:
             raise ValueError(f"reduction must be one of {_REDUCTIONS}, got {reduction!r}")
         _check_settings(height, width, tau_refs, eps)  # here, not at the first forward
+        _check_num_threads(num_threads)  # (as the settings: -3 was refused only at the first forward)
         self.height, self.width = int(height), int(width)
         self.tau_refs = tuple(float(t) for t in tau_refs)
         self.eps, self.normalize, self.reduction = float(eps), normalize_mode(normalize), reduction

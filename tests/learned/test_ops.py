@@ -364,6 +364,15 @@ def test_threads_split_samples_without_changing_results():
         NumbaTimestampLoss(H, W, num_threads=True)(x, y, tau, pol, u, v, offs)
 
 
+def test_module_refuses_a_bad_thread_count_where_it_is_given():
+    # (was refused only at the first forward, far from the setting)
+    for bad in (-3, 0, 2.5, True, "2"):
+        with pytest.raises(ValueError, match=f"num_threads must be None or a positive integer, got {bad!r}"):
+            NumbaTimestampLoss(H, W, num_threads=bad)
+    assert NumbaTimestampLoss(H, W, num_threads=np.int64(2)).num_threads == 2
+    assert NumbaTimestampLoss(H, W).num_threads is None
+
+
 def _loss_in_child(queue):
     x, y, tau, pol, u, v = _window(70, 80)
     queue.put(batched_timestamp_loss_op(x, y, tau, pol, u, v, [0, 30, 50, 80], H, W, reduction="none",
