@@ -7,7 +7,7 @@ import numbers
 
 import torch
 
-__all__ = ["is_count", "is_number", "nonfinite_names"]
+__all__ = ["image_size", "is_count", "is_number", "nonfinite_names"]
 
 
 def is_count(value, least: int) -> bool:
@@ -20,6 +20,18 @@ def is_number(value) -> bool:
     """``value`` is a finite real number (a Python or numpy int or float, not a bool): not passed through float(),
     which takes the text "1.5" as 1.5 and True as 1.0."""
     return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def image_size(size, name: str = "size") -> tuple[int, int]:
+    """``size`` (H, W) as two ints, each an integer >= 1 (:func:`is_count`): a ValueError naming ``name``
+    otherwise (int() took a size of 64.7 as 64, "64" as 64 and True as 1)."""
+    try:
+        pair = tuple(size)
+    except TypeError:  # (a scalar)
+        pair = ()
+    if len(pair) != 2 or not all(is_count(v, 1) for v in pair):
+        raise ValueError(f"{name} must be (H, W), two integers >= 1, got {size!r}")
+    return int(pair[0]), int(pair[1])
 
 
 def nonfinite_names(pairs) -> list[str]:

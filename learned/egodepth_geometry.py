@@ -33,7 +33,7 @@ from torch.nn import functional as F
 
 from cmax.se3 import rotation_log
 
-from ._checks import is_count
+from ._checks import image_size, is_count
 
 __all__ = [
     "crop_intrinsics",
@@ -90,11 +90,12 @@ def depth_from_disparity(disp_px: Tensor, focal_px: float, baseline_m: float) ->
 
 def upsample_disparity(disp: Tensor, size: tuple[int, int]) -> Tensor:
     """Disparity (N, C, h, w) in px of its grid -> (N, C, H, W) in px of the (H, W) grid: bilinear
-    (``align_corners=False``, as :func:`learned.losses.upsample_flow`) times ``W / w``."""
+    (``align_corners=False``, as :func:`learned.losses.upsample_flow`) times ``W / w``. ``size``: two integers
+    >= 1 (a ValueError otherwise: 64.7 was truncated to 64)."""
     if disp.dim() != 4:
         raise ValueError(f"disparity must be (N, C, h, w), got shape {tuple(disp.shape)}")
     h, w = disp.shape[2], disp.shape[3]
-    big_h, big_w = int(size[0]), int(size[1])
+    big_h, big_w = image_size(size)
     if (h, w) == (big_h, big_w):
         return disp
     return F.interpolate(disp, size=(big_h, big_w), mode="bilinear", align_corners=False) * (big_w / w)

@@ -33,7 +33,7 @@ import torch
 from torch import Tensor
 from torch.nn import functional as F
 
-from ._checks import is_count, nonfinite_names
+from ._checks import image_size, is_count, nonfinite_names
 from .ops import NonFiniteInputError, _as_offsets
 from .torch_loss import timestamp_loss
 
@@ -72,11 +72,12 @@ def charbonnier_smoothness_torch(flow: Tensor, eps: float = 1e-3, normalize: boo
 
 def upsample_flow(flow: Tensor, size: tuple[int, int]) -> Tensor:
     """Flow (N, 2, h, w) in px of its grid to (N, 2, H, W) in px of the (H, W) grid: bilinear
-    (``align_corners=False``), dx times ``W / w``, dy times ``H / h``. Identity when the sizes agree."""
+    (``align_corners=False``), dx times ``W / w``, dy times ``H / h``. Identity when the sizes agree. ``size``:
+    two integers >= 1 (a ValueError otherwise: 64.7 was truncated to 64, and the flow scaled by 64 / w)."""
     if flow.dim() != 4 or flow.shape[1] != 2:
         raise ValueError(f"flow must be (N, 2, h, w), got shape {tuple(flow.shape)}")
     h, w = flow.shape[2], flow.shape[3]
-    big_h, big_w = int(size[0]), int(size[1])
+    big_h, big_w = image_size(size)
     if (h, w) == (big_h, big_w):
         return flow
     up = F.interpolate(flow, size=(big_h, big_w), mode="bilinear", align_corners=False)

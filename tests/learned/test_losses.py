@@ -8,6 +8,7 @@ import torch
 
 from cmax.smoothness import charbonnier_smoothness
 from cmax.synthetic import make_window
+from learned.egodepth_geometry import upsample_disparity
 from learned.losses import (
     charbonnier_smoothness_torch,
     flow_loss,
@@ -112,6 +113,18 @@ def test_upsample_scales_values():
     ramp = torch.arange(5.0).view(1, 1, 1, 5).expand(1, 2, 4, 5).contiguous()
     up = upsample_flow(ramp, (16, 20))
     torch.testing.assert_close(up[0, 0, 0, 5:15], 4 * ((torch.arange(5.0, 15.0) - 1.5) / 4))
+
+
+def test_upsample_refuses_a_size_that_is_no_two_positive_integers():
+    flow = torch.zeros(1, 2, 4, 5)
+    # (int() truncated 64.7 to 64, took "16" as 16 and True as 1)
+    for bad in ((64.7, 20), (16, "20"), (True, 20), (0, 20), (16,), 16, (16, 20, 1), (16.0, 20)):
+        with pytest.raises(ValueError, match=r"size must be \(H, W\), two integers >= 1, got "):
+            upsample_flow(flow, bad)
+        with pytest.raises(ValueError, match=r"size must be \(H, W\), two integers >= 1, got "):
+            upsample_disparity(flow[:, :1], bad)
+    assert upsample_flow(flow, (np.int64(16), 20)).shape == (1, 2, 16, 20)
+    assert upsample_flow(flow, torch.Size([4, 5])) is flow
 
 
 def _tiny_batch(seed: int, h: int, w: int, sizes=(9, 7)):
