@@ -33,7 +33,7 @@ from torch.nn import functional as F
 
 from cmax.se3 import rotation_log
 
-from ._checks import image_size, is_count
+from ._checks import image_size, is_count, is_number
 
 __all__ = [
     "crop_intrinsics",
@@ -81,6 +81,31 @@ def _check_intrinsics(intrinsics: Tensor, n: int) -> Tensor:
     return k
 
 
+def _baseline(baseline_m, n: int) -> Tensor:
+    """``baseline_m`` (a number, or (N,) numbers: a tensor, array or list) as an (N,) tensor, each finite and
+    > 0: a TypeError for no real numbers (a bool was taken as 1 m, a complex one lost its imaginary part), a
+    ValueError for another length or a baseline that is not finite and positive (NaN / inf gave a NaN flow, 0
+    a zero depth, a negative one points behind the camera: each a flow, unsaid)."""
+    if isinstance(baseline_m, Tensor):
+        b = baseline_m if baseline_m.dtype != torch.bool and not baseline_m.is_complex() else None
+    else:
+        try:
+            arr = np.asarray(baseline_m)
+        except ValueError:  # (a ragged sequence)
+            arr = np.asarray(None)
+        b = torch.as_tensor(arr.astype(np.float64)) if arr.dtype.kind in "iuf" else None
+    if b is None:
+        raise TypeError(f"baseline_m must be a real number or ({n},) real numbers [m], got {baseline_m!r}")
+    b = b.reshape(-1)
+    if b.shape[0] not in (1, n):
+        raise ValueError(f"baseline_m must be a number or ({n},), got shape {tuple(b.shape)}")
+    bad = ~(torch.isfinite(b.detach()) & (b.detach() > 0))
+    if bool(bad.any()):
+        where = f" (sample {int(bad.nonzero()[0, 0])})" if b.shape[0] > 1 else ""
+        raise ValueError(f"baseline_m must be finite and > 0 m, got {b.detach()[bad][0].item()!r}{where}")
+    return b.expand(n)
+
+
 def depth_from_disparity(disp_px: Tensor, focal_px: float, baseline_m: float) -> Tensor:
     """Depth ``Z = f b / d`` [m] of disparities [px] (any shape, d > 0)."""
     if not (baseline_m > 0 and focal_px > 0):
@@ -126,11 +151,10 @@ def flow_from_disparity_pose(disp_px: Tensor, pose: Tensor, intrinsics: Tensor, 
         raise ValueError(f"num_bins must be an integer >= 2, got {num_bins!r}")
     dtype, device = disp_px.dtype, disp_px.device
     k = _check_intrinsics(intrinsics, n).to(dtype=dtype, device=device)
-    b = torch.as_tensor(baseline_m, dtype=dtype, device=device).reshape(-1)
-    if b.shape[0] == 1:
-        b = b.expand(n)
-    if b.shape[0] != n:
-        raise ValueError(f"baseline_m must be a number or ({n},), got shape {tuple(b.shape)}")
+    b = _baseline(baseline_m, n).to(dtype=dtype, device=device)
+    for name, value in (("min_depth_m", min_depth_m), ("min_disparity_px", min_disparity_px)):
+        if not (is_number(value) and value > 0):  # (NaN made every flow NaN, 0 or less an inf / NaN one)
+            raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
     fx, fy, cx, cy = (k[:, i].view(n, 1, 1) for i in range(4))
     ys, xs = torch.meshgrid(torch.arange(h, dtype=dtype, device=device), torch.arange(w, dtype=dtype, device=device),
                             indexing="ij")

@@ -164,6 +164,32 @@ def test_bad_shapes():
         flow_from_disparity_pose(torch.ones(1, 1, 3, 3), np.zeros((1, 6)), K[0], B_M, 9)
 
 
+def test_baseline_and_clamps_must_be_finite_positive_numbers():
+    disp, pose = torch.ones(2, 1, 3, 3), torch.zeros(2, 6)
+    disp[1] = 2.0
+    # (each gave a flow, unsaid: NaN / inf a NaN one, 0 a zero depth, a negative one points behind the camera)
+    for bad in (-0.1, 0.0, float("nan"), float("inf"), torch.tensor([0.1, -0.1]), [0.1, float("nan")]):
+        with pytest.raises(ValueError, match="baseline_m must be finite and > 0 m, got "):
+            flow_from_disparity_pose(disp, pose, K[0], bad, 9)
+    with pytest.raises(ValueError, match=r"baseline_m must be finite and > 0 m, got -0.1 \(sample 1\)"):
+        flow_from_disparity_pose(disp, pose, K[0], np.array([0.1, -0.1]), 9)
+    # (True was taken as a 1 m baseline, a complex one lost its imaginary part, "0.1" was a raw torch error)
+    for bad in (True, torch.tensor([True, True]), 0.1 + 1j, torch.tensor([0.1, 0.1], dtype=torch.complex64), "0.1",
+                None):
+        with pytest.raises(TypeError, match=r"baseline_m must be a real number or \(2,\) real numbers \[m\]"):
+            flow_from_disparity_pose(disp, pose, K[0], bad, 9)
+    with pytest.raises(ValueError, match=r"baseline_m must be a number or \(2,\), got shape \(3,\)"):
+        flow_from_disparity_pose(disp, pose, K[0], [0.1, 0.1, 0.1], 9)
+    for name in ("min_depth_m", "min_disparity_px"):
+        for bad in (0.0, -1e-3, float("nan"), float("inf"), True, "1e-3"):
+            with pytest.raises(ValueError, match=f"{name} must be a finite number > 0, got "):
+                flow_from_disparity_pose(disp, pose, K[0], B_M, 9, **{name: bad})
+    # a number, a tensor, an integer array or a list of baselines give one flow
+    want = flow_from_disparity_pose(disp, pose + 0.01, K[0], 2.0, 9)
+    for good in (2, torch.tensor([2.0, 2.0]), np.array([2, 2]), [2.0, 2.0], torch.tensor(2.0, dtype=torch.float64)):
+        torch.testing.assert_close(flow_from_disparity_pose(disp, pose + 0.01, K[0], good, 9), want, rtol=0, atol=0)
+
+
 def test_gradcheck_flow():
     rng = _rng(5)
     disp = torch.tensor(rng.uniform(1.0, 4.0, size=(2, 1, 3, 4)), requires_grad=True)
