@@ -73,11 +73,21 @@ def crop_intrinsics(fx: float, fy: float, cx: float, cy: float, crop_origin) -> 
 
 
 def _check_intrinsics(intrinsics: Tensor, n: int) -> Tensor:
-    k = torch.as_tensor(intrinsics)
+    """``intrinsics`` (N, 4) or (4,) as an (N, 4) tensor of real numbers, finite, with fx, fy > 0 (a complex one
+    lost its imaginary part, a bool one read as 0 / 1; NaN, or a focal length of 0, gave a NaN flow unsaid)."""
+    try:
+        k = torch.as_tensor(intrinsics)
+    except (TypeError, ValueError, RuntimeError):  # (a string, None, a ragged list: torch's own words)
+        k = None
+    if k is None or k.dtype == torch.bool or k.is_complex():
+        raise TypeError(f"intrinsics must be real numbers (fx, fy, cx, cy), got {intrinsics!r}")
     if k.dim() == 1 and k.shape[0] == 4:
         k = k.unsqueeze(0).expand(n, 4)
     if k.shape != (n, 4):
         raise ValueError(f"intrinsics must be (N, 4) = ({n}, 4) (fx, fy, cx, cy) or (4,), got {tuple(k.shape)}")
+    kd = k.detach()
+    if not bool(torch.isfinite(kd).all() & (kd[:, :2] > 0).all()):
+        raise ValueError(f"intrinsics must be finite with fx, fy > 0, got {kd.tolist() if n <= 4 else kd.shape}")
     return k
 
 
@@ -107,8 +117,9 @@ def _baseline(baseline_m, n: int) -> Tensor:
 
 
 def depth_from_disparity(disp_px: Tensor, focal_px: float, baseline_m: float) -> Tensor:
-    """Depth ``Z = f b / d`` [m] of disparities [px] (any shape, d > 0)."""
-    if not (baseline_m > 0 and focal_px > 0):
+    """Depth ``Z = f b / d`` [m] of disparities [px] (any shape, d > 0); ``focal_px`` and ``baseline_m``: finite
+    numbers > 0 (inf gave an infinite depth, True a 1 m baseline)."""
+    if not (is_number(baseline_m) and is_number(focal_px) and baseline_m > 0 and focal_px > 0):
         raise ValueError(f"depth from disparity needs focal_px > 0 and baseline_m > 0, got {focal_px}, {baseline_m}")
     return (float(focal_px) * float(baseline_m)) / disp_px
 
@@ -131,10 +142,10 @@ def flow_from_disparity_pose(disp_px: Tensor, pose: Tensor, intrinsics: Tensor, 
     """Dense flow (N, 2, H, W) in **px per bin** of a disparity (N, 1, H, W) [px, > 0] and a pose (N, 6)
     = (psi, beta, phi [rad], T [m]) through the camera (see the module docstring for the equations).
 
-    ``intrinsics``: (N, 4) or (4,) ``(fx, fy, cx, cy)`` of the disparity's pixel grid; ``baseline_m``: a
-    number or (N,); ``num_bins``: B of the volume (B - 1 bins span the window). Disparities below
-    ``min_disparity_px`` are clamped to it (a saturated sigmoid would otherwise put points at infinity
-    and make the flow NaN). Differentiable in ``disp_px`` and ``pose``; computed in their dtype.
+    ``intrinsics``: (N, 4) or (4,) ``(fx, fy, cx, cy)`` of the disparity's pixel grid (finite, fx, fy > 0);
+    ``baseline_m``: a number or (N,) (finite, > 0 m); ``num_bins``: B of the volume (B - 1 bins span the
+    window). Disparities below ``min_disparity_px`` are clamped to it (a saturated sigmoid would otherwise put
+    points at infinity and make the flow NaN). Differentiable in ``disp_px`` and ``pose``; computed in their dtype.
     """
     for name, t in (("disp_px", disp_px), ("pose", pose)):
         if not isinstance(t, Tensor):

@@ -190,6 +190,24 @@ def test_baseline_and_clamps_must_be_finite_positive_numbers():
         torch.testing.assert_close(flow_from_disparity_pose(disp, pose + 0.01, K[0], good, 9), want, rtol=0, atol=0)
 
 
+def test_intrinsics_and_depth_numbers_are_checked():
+    disp, pose = torch.ones(1, 1, 3, 3), torch.zeros(1, 6)
+    # (NaN, or a focal length of 0, gave a NaN flow; a complex K lost its imaginary part, a bool one read 0 / 1)
+    for bad in ([F_PX, 190.0, float("nan"), 11.0], [0.0, 190.0, 20.5, 11.0], [F_PX, -190.0, 20.5, 11.0],
+                [float("inf"), 190.0, 20.5, 11.0]):
+        with pytest.raises(ValueError, match="intrinsics must be finite with fx, fy > 0, got "):
+            flow_from_disparity_pose(disp, pose, torch.tensor(bad), B_M, 9)
+    for bad in (K[0].to(torch.complex128), torch.ones(4, dtype=torch.bool), "K", None):
+        with pytest.raises(TypeError, match=r"intrinsics must be real numbers \(fx, fy, cx, cy\), got "):
+            flow_from_disparity_pose(disp, pose, bad, B_M, 9)
+    want = flow_from_disparity_pose(disp, pose + 0.01, torch.tensor([200.0, 190.0, 20.0, 11.0]), B_M, 9)
+    got = flow_from_disparity_pose(disp, pose + 0.01, np.array([200, 190, 20, 11]), B_M, 9)
+    torch.testing.assert_close(got, want, rtol=0, atol=0)
+    for focal, base in ((F_PX, float("inf")), (float("inf"), B_M), (F_PX, True), (F_PX, float("nan"))):
+        with pytest.raises(ValueError, match="depth from disparity needs focal_px > 0 and baseline_m > 0"):
+            depth_from_disparity(torch.tensor(2.0), focal, base)
+
+
 def test_gradcheck_flow():
     rng = _rng(5)
     disp = torch.tensor(rng.uniform(1.0, 4.0, size=(2, 1, 3, 4)), requires_grad=True)
