@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ._arrays import real_f64
 from .events import _number
 
 __all__ = ["census_offsets", "census_transform", "soft_census_transform", "soft_census_vjp"]
@@ -37,7 +38,7 @@ def census_offsets(window: int) -> list[tuple[int, int]]:
 
 def _differences(image: np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray]:
     r = _window(window) // 2  # (checked before it is used)
-    img = np.asarray(image, dtype=np.float64)
+    img = real_f64(image, "image")
     if img.ndim != 2:
         raise ValueError(f"image must have shape (H, W), got {img.shape}")
     h, w = img.shape
@@ -79,7 +80,7 @@ def soft_census_vjp(image: np.ndarray, grad_out: np.ndarray, window: int = 7, be
     the transform's: 0 gave NaN, a negative one the gradient of its absolute value)."""
     beta = _beta(beta)
     d, mask = _differences(image, window)
-    g = np.asarray(grad_out, dtype=np.float64)
+    g = real_f64(grad_out, "grad_out")
     if g.shape != d.shape:
         raise ValueError(f"grad_out must have shape {d.shape}, got {g.shape}")
     dsoft = beta * beta / (d * d + beta * beta) ** 1.5 * g * mask  # d soft / d d, times upstream

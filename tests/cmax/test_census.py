@@ -97,3 +97,20 @@ def test_bad_input():
         with pytest.raises(TypeError, match="census window must be an integer"):
             census_transform(img, bad)
     assert census_transform(img, np.int64(3)).shape == (8, 4, 4)
+
+
+def test_images_that_hold_no_real_numbers_are_refused():
+    """A complex image lost its imaginary part with only a ComplexWarning, a bool one (a mask) was read as 0 / 1,
+    a string image was parsed."""
+    img = np.random.default_rng(4).normal(size=(4, 5))
+    for bad, kind in ((img + 1j, "complex128"), (img > 0, "bool"), (img.astype(str), "<U")):
+        for call in (lambda a: census_transform(a, 3), lambda a: soft_census_transform(a, 3),
+                     lambda a: soft_census_vjp(a, np.zeros((8, 4, 5)), 3)):
+            with pytest.raises(TypeError, match=f"image must hold real numbers, got {kind}"):
+                call(bad)
+    with pytest.raises(TypeError, match=r"grad_out must hold real numbers, got complex128 values \(complex: its "
+                                        "imaginary part would be dropped\\)"):
+        soft_census_vjp(img, np.zeros((8, 4, 5), complex), 3)
+    # integer images are real numbers: the same descriptor as their float copy
+    ints = np.arange(20, dtype=np.int16).reshape(4, 5) % 3
+    np.testing.assert_array_equal(census_transform(ints, 3), census_transform(ints.astype(float), 3))
