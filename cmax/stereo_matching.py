@@ -38,6 +38,7 @@ from numba import njit
 from scipy.ndimage import distance_transform_edt, maximum_filter
 
 from . import _numba_setup  # noqa: F401  (threading layer before any kernel compiles)
+from ._arrays import real_f64
 from .events import _number, _whole_size
 
 __all__ = ["fill_background", "fill_nearest", "match_disparity", "ncc_cost_volume"]
@@ -106,8 +107,8 @@ def _cost_kernel(a, b, max_d, ry, rx, out):
 
 
 def _images(a, b) -> tuple[np.ndarray, np.ndarray]:
-    a = np.asarray(a, dtype=np.float64)
-    b = np.asarray(b, dtype=np.float64)
+    a = real_f64(a, "left")
+    b = real_f64(b, "right")
     if a.ndim == 2:
         a = a[None]
     if b.ndim == 2:
@@ -354,7 +355,7 @@ def fill_background(values: np.ndarray) -> np.ndarray:
     """``values`` (H, W) disparities with each NaN replaced by the smaller (farther) of the nearest
     finite values on its left and on its right in the same row (the one there is, at a row's ends).
     Rows without a finite value stay NaN (:func:`fill_nearest` fills them)."""
-    values = np.asarray(values, dtype=np.float64)
+    values = real_f64(values, "values")
     if values.ndim != 2:
         raise ValueError(f"values must be (H, W), got shape {values.shape}")
     out = np.empty_like(values)
@@ -366,7 +367,7 @@ def fill_nearest(values: np.ndarray) -> np.ndarray:
     """``values`` (H, W) with every NaN replaced by the nearest finite value (Euclidean distance; ties
     by scipy's distance transform). Raises ValueError when no value is finite, or for values that are not
     (H, W) (a 1-D or 3-D array was a bare "not enough / too many values to unpack")."""
-    values = np.asarray(values, dtype=np.float64)
+    values = real_f64(values, "values")
     if values.ndim != 2:
         raise ValueError(f"values must be (H, W), got shape {values.shape}")
     known = np.isfinite(values)

@@ -266,3 +266,21 @@ def test_rectangular_shift_window_keeps_the_rows_of_a_slanted_plane():
         inside[:8], inside[-8:], inside[:, :24], inside[:, -8:] = False, False, False, False
         errors[name] = float(np.mean(np.abs(d - truth)[inside]))
     assert errors["rows"] < 0.8 * errors["square"], errors
+
+
+def test_images_and_values_that_hold_no_real_numbers_are_refused():
+    """Complex images lost their imaginary parts with only a ComplexWarning, bool ones (masks) were read as 0 / 1."""
+    rng = np.random.default_rng(8)
+    img = rng.random((12, 20))
+    for bad, kind in ((img + 1j, "complex128"), (img > 0.5, "bool")):
+        with pytest.raises(TypeError, match=f"left must hold real numbers, got {kind} values"):
+            ncc_cost_volume(bad, img, 4, 2)
+        with pytest.raises(TypeError, match=f"right must hold real numbers, got {kind} values"):
+            match_disparity(img, bad, 4, 2, 1)
+        for fill in (fill_background, fill_nearest):
+            with pytest.raises(TypeError, match=f"values must hold real numbers, got {kind} values"):
+                fill(bad)
+    with pytest.raises(TypeError, match="left must be an array of real numbers, got a ragged list"):
+        ncc_cost_volume([[1.0, 2.0], [3.0]], img, 4, 2)
+    ints = (img * 10).astype(np.int32)
+    np.testing.assert_array_equal(ncc_cost_volume(ints, ints, 4, 2), ncc_cost_volume(ints * 1.0, ints * 1.0, 4, 2))
