@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ._arrays import real_f64
 from .camera import PinholeCamera
 from .events import Events, _number, _whole_size
 from .loss_kernels import sample
@@ -48,10 +49,10 @@ def sample_bilinear(image: np.ndarray, qx: np.ndarray, qy: np.ndarray) -> np.nda
     to the image): :func:`cmax.loss_kernels.sample` at the clamped points, per leading index. Returns
     (..., *qx.shape). ValueError for an image that is not (..., H, W) with H, W >= 1, points of two shapes
     (a (2, 3) ``qx`` was paired with a (6,) ``qy``) or NaN points (which have no place to clamp to)."""
-    img = np.asarray(image, dtype=np.float64)
+    img = real_f64(image, "image")
     if img.ndim < 2 or min(img.shape[-2:]) < 1:
         raise ValueError(f"image must be (..., H, W) with H, W >= 1, got shape {img.shape}")
-    qx, qy = np.asarray(qx, np.float64), np.asarray(qy, np.float64)
+    qx, qy = real_f64(qx, "qx"), real_f64(qy, "qy")
     if qx.shape != qy.shape:
         raise ValueError(f"qx and qy must have one shape, got {qx.shape} and {qy.shape}")
     if np.isnan(qx).any() or np.isnan(qy).any():
@@ -99,8 +100,8 @@ class RawGrid:
     _qy: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
-        mx = np.asarray(self.map_x, dtype=np.float64)
-        my = np.asarray(self.map_y, dtype=np.float64)
+        mx = real_f64(self.map_x, "map_x")
+        my = real_f64(self.map_y, "map_y")
         if mx.ndim != 2 or mx.shape != my.shape or min(mx.shape) < 2:  # (np.gradient's own error under 2)
             raise ValueError(f"map_x and map_y must both be (H, W), H, W >= 2, got {mx.shape} and {my.shape}")
         a, b = np.gradient(mx, axis=1), np.gradient(mx, axis=0)  # dqx/dx, dqx/dy
@@ -111,7 +112,7 @@ class RawGrid:
         object.__setattr__(self, "map_x", np.where(np.isfinite(mx), mx, 0.0))
         object.__setattr__(self, "map_y", np.where(np.isfinite(my), my, 0.0))
         if self.depth_ratio is not None:
-            ratio = np.asarray(self.depth_ratio, dtype=np.float64)
+            ratio = real_f64(self.depth_ratio, "depth_ratio")
             if ratio.shape != mx.shape or not np.all(np.isfinite(ratio) & (ratio > 0)):
                 raise ValueError(f"depth_ratio must be a positive, finite {mx.shape} array")
             object.__setattr__(self, "depth_ratio", ratio)
@@ -150,21 +151,27 @@ class RawGrid:
             raise ValueError(f"the {what} is {tuple(shape)}, the rectified canvas is {self.canvas_shape}")
 
     def field(self, image: np.ndarray) -> np.ndarray:
-        """A scalar field (..., Hc, Wc) of the rectified canvas, on the raw grid (bilinear; its dtype kept)."""
-        a = np.asarray(image)
+        """A scalar field (..., Hc, Wc) of the rectified canvas, on the raw grid (bilinear; its dtype kept). A
+        TypeError for one that holds no real numbers (a complex one lost its imaginary part, a bool mask came
+        back True wherever it touched a True pixel)."""
+        return self._field(image, "image")
+
+    def _field(self, image, name: str) -> np.ndarray:
+        a = real_f64(image, name)
         self._check(a.shape, "field")
-        return sample_bilinear(a.astype(np.float64), self._qx, self._qy).astype(a.dtype)
+        return sample_bilinear(a, self._qx, self._qy).astype(np.asarray(image).dtype)
 
     def inverse_depth(self, image: np.ndarray) -> np.ndarray:
         """An inverse depth (Hc, Wc) of the rectified canvas, on the raw grid: :meth:`field`, then over
         ``depth_ratio`` (the raw camera's z) when the grid has one."""
+        out = self._field(image, "inverse depth")
         a = np.asarray(image)
-        out = self.field(a)
         return out if self.depth_ratio is None else (out / self.depth_ratio).astype(a.dtype)
 
     def depth(self, depth_raw_grid: np.ndarray) -> np.ndarray:
         """A depth (..., H, W) already on the raw grid but as the rectified camera's z, as the raw camera's
         z (times ``depth_ratio``; unchanged without one)."""
+        real_f64(depth_raw_grid, "depth")  # (a complex one lost its imaginary part, a bool one read as 0 / 1 m)
         a = np.asarray(depth_raw_grid)
         if a.shape[-2:] != self.shape:  # (a (W,) row was broadcast against the ratio, unsaid)
             raise ValueError(f"the depth is {a.shape}, the raw grid is {self.shape}")
@@ -176,10 +183,11 @@ class RawGrid:
         invertible. A raw pixel whose rectified point lies beyond the canvas (the rectified image, by
         default) takes the flow at the canvas's nearest point (see :meth:`rotating_flow` for a rotation's
         own field there)."""
+        f64 = real_f64(flow, "flow")
         f = np.asarray(flow)
         if f.shape != (2, *self.canvas_shape):
             raise ValueError(f"the flow is {f.shape}, the rectified canvas is {self.canvas_shape}")
-        return self._to_raw(sample_bilinear(f.astype(np.float64), self._qx, self._qy), f.dtype)
+        return self._to_raw(sample_bilinear(f64, self._qx, self._qy), f.dtype)
 
     def _to_raw(self, fq: np.ndarray, dtype) -> np.ndarray:
         """``J^-1`` times the rectified flow ``fq`` (2, H, W) at each raw pixel's rectified point."""
@@ -211,10 +219,11 @@ class RawGrid:
 
         if not isinstance(camera, PinholeCamera):  # (None was an AttributeError, and only where a point lay beyond)
             raise TypeError(f"camera must be a cmax.camera.PinholeCamera, got {type(camera).__name__}")
+        real_f64(flow, "flow")
         f = np.asarray(flow)
         if f.shape != (2, *self.canvas_shape):
             raise ValueError(f"the flow is {f.shape}, the rectified canvas is {self.canvas_shape}")
-        w = np.asarray(w, np.float64).ravel()
+        w = real_f64(w, "w").ravel()
         if w.shape != (3,):
             raise ValueError(f"w must be the (3,) angular velocity, got shape {np.shape(w)}")
         if not np.all(np.isfinite(w)):
@@ -277,6 +286,7 @@ class RectifiedSolver:
         ``camera`` and a result with a finite ``angular_velocity_rad_per_s``, the flow by
         :meth:`RawGrid.rotating_flow`."""
         grid = self._grid
+        real_f64(result.flow_px_per_s, "the result's flow_px_per_s")  # (an all-zero complex one came back complex)
         flow = np.asarray(result.flow_px_per_s)
         if flow.shape != (2, *grid.canvas_shape):
             raise ValueError(f"the result's flow is {flow.shape}, the rectified canvas is {grid.canvas_shape}")
@@ -293,7 +303,8 @@ class RectifiedSolver:
             changes["inverse_depth"] = grid.inverse_depth(depth)
         extras = getattr(result, "extras", None)
         if isinstance(extras, dict):
-            moved = {k: grid.field(v) for k, v in extras.items() if np.shape(v) == grid.canvas_shape}
+            moved = {k: grid._field(v, f"the result's extras[{k!r}]") for k, v in extras.items()
+                     if np.shape(v) == grid.canvas_shape}
             if moved:
                 changes["extras"] = {**extras, **moved}
         return dataclasses.replace(result, **changes)

@@ -92,6 +92,47 @@ def test_non_finite_map_entries_give_zero_flow_and_bad_shapes_fail():
         RectifiedSolver(None, None, mx, my[:-1])
 
 
+def test_fields_and_maps_that_hold_no_real_numbers_are_named():
+    """Complex fields lost their imaginary part with only a ComplexWarning (and came back complex), a bool mask
+    came back True wherever the bilinear sample touched a True pixel, a complex map lost its imaginary part."""
+    from cmax.camera import PinholeCamera
+    from cmax.rectified import RawGrid
+
+    mx, my = _affine_maps()
+    grid = RawGrid(mx, my, depth_ratio=np.ones((H, W)))
+    cam = PinholeCamera(14.0, 14.0, 7.3, 5.6, (H, W))
+    field = np.random.default_rng(1).random((H, W))
+    for bad, kind in ((field + 1j, "complex128"), (field > 0.5, "bool")):
+        with pytest.raises(TypeError, match=f"image must hold real numbers, got {kind} values"):
+            grid.field(bad)
+        with pytest.raises(TypeError, match=f"inverse depth must hold real numbers, got {kind} values"):
+            grid.inverse_depth(bad)
+        with pytest.raises(TypeError, match=f"depth must hold real numbers, got {kind} values"):
+            grid.depth(bad)
+        with pytest.raises(TypeError, match=f"flow must hold real numbers, got {kind} values"):
+            grid.flow(np.stack([bad, bad]))
+        with pytest.raises(TypeError, match=f"flow must hold real numbers, got {kind} values"):
+            grid.rotating_flow(np.stack([bad, bad]), cam, np.zeros(3))
+        with pytest.raises(TypeError, match=f"image must hold real numbers, got {kind} values"):
+            sample_bilinear(bad, mx, my)
+        for name in ("map_x", "map_y", "depth_ratio"):
+            given = {"map_x": mx, "map_y": my, "depth_ratio": np.ones((H, W)), name: bad}
+            with pytest.raises(TypeError, match=f"{name} must hold real numbers, got {kind} values"):
+                RawGrid(**given)
+        wrap = RectifiedSolver(None, None, mx, my)
+        with pytest.raises(TypeError, match=r"the result's extras\['mask'\] must hold real numbers"):
+            wrap.to_raw(_Result(np.ones((2, H, W)), extras={"mask": bad}))
+    with pytest.raises(TypeError, match="the result's flow_px_per_s must hold real numbers, got complex128"):
+        RectifiedSolver(None, None, mx, my).to_raw(_Result(np.zeros((2, H, W), complex)))
+    with pytest.raises(TypeError, match="w must hold real numbers, got complex128"):
+        grid.rotating_flow(np.stack([field, field]), cam, np.zeros(3) + 1j)
+    with pytest.raises(TypeError, match="qx must hold real numbers, got complex128"):
+        sample_bilinear(field, mx + 0j, my)
+    # real fields keep their dtype, integers included
+    assert grid.field(field.astype(np.float32)).dtype == np.float32
+    assert grid.field((field * 10).astype(np.int32)).dtype == np.int32
+
+
 def test_bad_grid_settings_are_named():
     """A canvas_size of (4.7, 6.2) was truncated, ("12", "16") and (True, 16) taken, NaN / inf int()'s own
     errors; an offset of three, one or a scalar a bare unpacking error, a string float()'s; maps of one row
