@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from ._arrays import real_f64
 from .camera import PinholeCamera
 from .events import _number
 from .motion_models import rotation_basis, translation_basis
@@ -144,10 +145,7 @@ def fit_rigid_to_flow(camera: PinholeCamera, x, y, du, dv, weights=None, *, num_
     refine_steps = _count(refine_steps, "refine_steps", 2)
     if not isinstance(camera, PinholeCamera):  # (an AttributeError inside the motion bases)
         raise TypeError(f"camera must be a cmax.camera.PinholeCamera, got {type(camera).__name__}")
-    x = np.asarray(x, np.float64)
-    y = np.asarray(y, np.float64)
-    fu = np.asarray(du, np.float64)
-    fv = np.asarray(dv, np.float64)
+    x, y, fu, fv = (real_f64(a, name) for a, name in ((x, "x"), (y, "y"), (du, "du"), (dv, "dv")))
     n = x.shape[0] if x.ndim == 1 else -1  # (0-d points: an IndexError)
     if n < 0 or any(a.shape != (n,) for a in (y, fu, fv)):
         raise ValueError("x, y, du, dv must be 1-D arrays of one length")
@@ -155,7 +153,7 @@ def fit_rigid_to_flow(camera: PinholeCamera, x, y, du, dv, weights=None, *, num_
         raise ValueError(f"a rigid fit needs at least 6 points, got {n}")
     if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):  # (numba's LinAlgError of the 3 x 3 solve)
         raise ValueError("the points x, y must be finite")
-    c = np.ones(n) if weights is None else np.asarray(weights, np.float64)
+    c = np.ones(n) if weights is None else real_f64(weights, "weights")
     if c.shape != (n,) or np.any(c < 0) or not np.all(np.isfinite(c)) or not c.sum() > 0:
         raise ValueError("weights must be (N,) finite, non-negative and not all zero")
     if not (np.all(np.isfinite(fu)) and np.all(np.isfinite(fv))):

@@ -94,6 +94,22 @@ def test_bad_camera_and_points_are_named():
             fit_rigid_to_flow(CAM, x, bad, zero, zero)
 
 
+def test_points_that_hold_no_real_numbers_are_named():
+    """Complex points or displacements lost their imaginary parts with only a ComplexWarning, bool weights (a
+    mask) were read as 0 / 1 weights, strings of digits were parsed."""
+    rng = np.random.default_rng(5)
+    x, y = rng.uniform(0, 346, 20), rng.uniform(0, 260, 20)
+    du, dv = rng.normal(size=20), rng.normal(size=20)
+    args = {"x": x, "y": y, "du": du, "dv": dv}
+    for name in ("x", "y", "du", "dv", "weights"):
+        for bad, kind in ((args.get(name, np.ones(20)) + 0.5j, "complex128"), (np.ones(20, bool), "bool"),
+                          (np.full(20, "1.5"), "<U3")):
+            given = {**args, "weights": None, name: bad}
+            with pytest.raises(TypeError, match=f"{name} must hold real numbers, got {kind} values"):
+                fit_rigid_to_flow(CAM, given["x"], given["y"], given["du"], given["dv"], given["weights"],
+                                  num_directions=20, refine_rounds=0)
+
+
 def test_counts_that_are_no_counts_are_named():
     """num_directions, refine_rounds and refine_steps below their least were clipped to it (0 directions made
     one), fractions truncated or range()'s TypeError, strings int()'s or a comparison's error; 10**9 rounds
