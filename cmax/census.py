@@ -18,20 +18,31 @@ import numpy as np
 from ._arrays import real_f64
 from .events import _number
 
-__all__ = ["census_offsets", "census_transform", "soft_census_transform", "soft_census_vjp"]
+__all__ = ["MAX_WINDOW", "census_offsets", "census_transform", "soft_census_transform", "soft_census_vjp"]
+
+#: The largest census window: 51 x 51, 2600 channels, whose descriptor of a 346 x 260 DAVIS image takes 1.9 GB
+#: (float64; the transform holds the differences and their mask besides). The windows in use are 5 (the egodepth
+#: training's ``census_window``) and 7 (the default here and in :mod:`learned.stereo_loss`); 51 is the largest the
+#: egodepth training config has taken. Unbounded, ``census_offsets(10**5 + 1)`` built a list of 10**10 offsets (a
+#: hang), and a window of 1001 asked for a descriptor of 720 GB of that image.
+MAX_WINDOW = 51
 
 
 def _window(window) -> int:
-    """``window`` as an int: a TypeError unless an integer, a ValueError unless odd and >= 3."""
+    """``window`` as an int: a TypeError unless an integer, a ValueError unless odd, >= 3 and at most
+    :data:`MAX_WINDOW`."""
     window = _number(window, "census window", integer=True)
     if window < 3 or window % 2 != 1:
         raise ValueError(f"census window must be an odd integer >= 3, got {window}")
+    if window > MAX_WINDOW:
+        raise ValueError(f"census window must be at most {MAX_WINDOW} (cmax.census.MAX_WINDOW: "
+                         f"{MAX_WINDOW ** 2 - 1} channels), got {window}")
     return window
 
 
 def census_offsets(window: int) -> list[tuple[int, int]]:
     """(dy, dx) offsets of the descriptor's channels, row-major, centre excluded (``window``: an integer, else a
-    TypeError; a string was a bare comparison error, 3.0 range()'s)."""
+    TypeError; a string was a bare comparison error, 3.0 range()'s; odd, from 3 to :data:`MAX_WINDOW`)."""
     r = _window(window) // 2
     return [(dy, dx) for dy in range(-r, r + 1) for dx in range(-r, r + 1) if (dy, dx) != (0, 0)]
 
@@ -42,6 +53,9 @@ def _differences(image: np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray
     if img.ndim != 2:
         raise ValueError(f"image must have shape (H, W), got {img.shape}")
     h, w = img.shape
+    if r >= min(h, w):  # (offsets that reach no pixel of the image: channels of zeros, and memory, for nothing)
+        raise ValueError(f"census window {2 * r + 1} does not fit a {h} x {w} image: each offset must reach a pixel "
+                         f"of it (a window of at most 2 min(H, W) - 1 = {2 * min(h, w) - 1})")
     padded = np.pad(img, r, mode="constant")
     valid = np.pad(np.ones_like(img), r, mode="constant")
     offs = census_offsets(window)

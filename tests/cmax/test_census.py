@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cmax.census import census_offsets, census_transform, soft_census_transform, soft_census_vjp
+from cmax.census import MAX_WINDOW, census_offsets, census_transform, soft_census_transform, soft_census_vjp
 from tests import naive
 
 
@@ -114,3 +114,24 @@ def test_images_that_hold_no_real_numbers_are_refused():
     # integer images are real numbers: the same descriptor as their float copy
     ints = np.arange(20, dtype=np.int16).reshape(4, 5) % 3
     np.testing.assert_array_equal(census_transform(ints, 3), census_transform(ints.astype(float), 3))
+
+
+def test_a_huge_window_is_refused_before_anything_is_built():
+    """census_offsets(10**5 + 1) built 10**10 offsets (a hang); a window of 1001 asked for 720 GB of a DAVIS image."""
+    assert MAX_WINDOW == 51 and len(census_offsets(MAX_WINDOW)) == 2600
+    for bad in (53, 1001, 10**5 + 1, 10**30 + 1):
+        with pytest.raises(ValueError, match=f"census window must be at most 51 \\(cmax.census.MAX_WINDOW: 2600 "
+                                             f"channels\\), got {bad}"):
+            census_offsets(bad)
+        with pytest.raises(ValueError, match="census window must be at most 51"):
+            soft_census_transform(np.zeros((4, 4)), bad)
+
+
+def test_the_window_must_fit_the_image():
+    """Offsets that reach no pixel gave channels of zeros (and took their memory) for nothing."""
+    img = np.random.default_rng(6).normal(size=(3, 8))
+    assert census_transform(img, 5).shape == (24, 3, 8)  # radius 2 < 3 rows: each offset reaches a pixel
+    for call in (census_transform, soft_census_transform, lambda a, w: soft_census_vjp(a, np.zeros((48, 3, 8)), w)):
+        with pytest.raises(ValueError, match=r"census window 7 does not fit a 3 x 8 image: each offset must reach a "
+                                             r"pixel of it \(a window of at most 2 min\(H, W\) - 1 = 5\)"):
+            call(img, 7)
