@@ -32,6 +32,8 @@ import torch
 from torch import Tensor
 from torch.nn import functional as F
 
+from cmax.census import MAX_WINDOW
+
 from ._checks import is_count
 from .ops import _as_offsets
 
@@ -80,8 +82,14 @@ def event_count_image(x: Tensor, y: Tensor, offsets: Tensor | Sequence[int], hei
 
 
 def _offsets(window: int) -> list[tuple[int, int]]:
-    if isinstance(window, bool) or int(window) != window or window < 3 or window % 2 != 1:
-        raise ValueError(f"census window must be an odd integer >= 3, got {window}")
+    """As :func:`cmax.census.census_offsets`: ``window`` an odd integer from 3 to :data:`cmax.census.MAX_WINDOW`
+    (5.0 passed int()'s test and was range()'s TypeError, NaN int()'s ValueError; 10**5 + 1 built 10**10
+    offsets, a hang)."""
+    if not is_count(window, 3) or window % 2 != 1:
+        raise ValueError(f"census window must be an odd integer >= 3, got {window!r}")
+    if window > MAX_WINDOW:
+        raise ValueError(f"census window must be at most {MAX_WINDOW} (cmax.census.MAX_WINDOW: "
+                         f"{MAX_WINDOW ** 2 - 1} channels), got {window}")
     r = window // 2
     return [(dy, dx) for dy in range(-r, r + 1) for dx in range(-r, r + 1) if (dy, dx) != (0, 0)]
 

@@ -93,6 +93,7 @@ from pathlib import Path
 import torch
 
 from cmax.camera import CameraError, PinholeCamera
+from cmax.census import MAX_WINDOW as MAX_CENSUS_WINDOW
 from cmax.stereo_sync import SYNC_TOLERANCE_S
 
 from ._checks import is_number
@@ -219,6 +220,8 @@ class EgoDepthConfig(TrainConfig):
                                  f"x crop {h} x {cw}, float32) would take {census / 2 ** 30:.4g} GiB, over the "
                                  f"{MAX_BATCH_TENSOR_BYTES >> 30} GiB a batch's tensor may take; use a smaller window "
                                  "(default 5)")
+        if w > MAX_CENSUS_WINDOW:  # (the loss's own bound: named here, not at the first step)
+            bad("census_window", f"must be at most {MAX_CENSUS_WINDOW} (cmax.census.MAX_WINDOW)")
         if self.camera != "left":
             bad("camera", "the egodepth network trains on both cameras (samples are drawn on the left one)")
         if self.max_flow_px_per_bin is not None:

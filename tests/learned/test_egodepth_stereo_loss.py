@@ -52,6 +52,16 @@ def test_soft_census_gradient_equals_cmax_vjp():
 def test_census_bad_window():
     with pytest.raises(ValueError, match="odd integer >= 3"):
         census_transform_torch(torch.zeros(1, 1, 4, 4), 4)
+    # (5.0 passed int()'s test and was range()'s TypeError, NaN int()'s ValueError, True was refused by luck)
+    for bad in (5.0, float("nan"), True, "5", None):
+        with pytest.raises(ValueError, match=f"census window must be an odd integer >= 3, got {bad!r}"):
+            soft_census_transform_torch(torch.zeros(1, 1, 4, 4), bad)
+    # (10**5 + 1 built 10**10 offsets: a hang) as cmax.census's bound
+    for bad in (53, 10**5 + 1):
+        with pytest.raises(ValueError, match=rf"census window must be at most 51 \(cmax.census.MAX_WINDOW: 2600 "
+                                             rf"channels\), got {bad}"):
+            census_transform_torch(torch.zeros(1, 1, 4, 4), bad)
+    assert census_transform_torch(torch.zeros(1, 1, 4, 4), np.int64(3)).shape == (1, 8, 4, 4)
 
 
 def test_warping_right_by_known_disparity_recovers_left():

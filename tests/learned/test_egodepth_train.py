@@ -128,6 +128,11 @@ def test_config_checks(seq, tmp_path):
                                          r"take 1.954e\+05 GiB, over the 16 GiB"):
         EgoDepthConfig(census_window=10001)
     assert EgoDepthConfig(census_window=51).census_window == 51  # (generous: the default is 5)
+    # past the census's own bound (cmax.census.MAX_WINDOW) on a crop small enough for the memory bound: named
+    # here, not at the first step's loss
+    with pytest.raises(ValueError, match=r"EgoDepthConfig.census_window = 53: must be at most 51 "
+                                         r"\(cmax.census.MAX_WINDOW\)"):
+        EgoDepthConfig(census_window=53, crop=(32, 32))
     with pytest.raises(ValueError, match="EgoDepthConfig.camera"):
         EgoDepthConfig(camera="right")
     with pytest.raises(ValueError, match="EgoDepthConfig.val_data"):
