@@ -37,6 +37,7 @@ from cmax.driver import DriverError, run_records
 from cmax.mvsec import MvsecData
 from cmax.result_file import WindowRecord
 
+from ._checks import is_count, is_number
 from .train import model_from_checkpoint, read_checkpoint
 from .volume import event_volume
 
@@ -89,13 +90,16 @@ def write_network_result(record_of, windows, out: Path, sensor_size, attrs: dict
         raise ValueError(str(exc)) from exc
 
 
-def check_predict_args(region: str, dt, out, data_file) -> tuple[int, Path, Path]:
+def check_predict_args(region: str, dt, out, data_file, frame_step=1) -> tuple[int, Path, Path]:
     """``(dt, out, data_file)`` checked (ValueError naming the argument): a known region, a positive whole
-    number of frames, an output that is not the input. Shared by the predictors."""
+    number of frames (NaN and inf were int()'s raw errors), an output that is not the input; and
+    ``frame_step`` an integer >= 1 (2.5 was truncated to 2 by the frame windows). Shared by the predictors."""
     if region not in _REGIONS:
         raise ValueError(f"region must be one of {_REGIONS}, got {region!r}")
-    if isinstance(dt, bool) or int(dt) != dt or int(dt) < 1:
+    if not (is_number(dt) and int(dt) == dt and dt >= 1):
         raise ValueError(f"dt must be a positive number of frames, got {dt!r}")
+    if not is_count(frame_step, 1):
+        raise ValueError(f"frame_step must be an integer >= 1 (frames), got {frame_step!r}")
     out, data_file = Path(out), Path(data_file)
     if out.resolve() == data_file.resolve():
         raise ValueError("out must not be the input data file")
@@ -103,11 +107,12 @@ def check_predict_args(region: str, dt, out, data_file) -> tuple[int, Path, Path
 
 
 def input_count(config: dict, num_events: int | None) -> int:
-    """Events per network input: ``num_events``, or the training config's (ValueError below 2)."""
-    count = int(config["num_events"] if num_events is None else num_events)
-    if count < 2:
-        raise ValueError(f"num_events must be >= 2, got {num_events}")
-    return count
+    """Events per network input: ``num_events``, or the training config's (a ValueError unless an integer >= 2:
+    int() truncated 2.5 to 2, and read "600" as 600)."""
+    count = config["num_events"] if num_events is None else num_events
+    if not is_count(count, 2):
+        raise ValueError(f"num_events must be an integer >= 2, got {count!r}")
+    return int(count)
 
 
 def predict(checkpoint: str | os.PathLike, data_file: str | os.PathLike, dt: int, out: str | os.PathLike, *,
@@ -133,7 +138,7 @@ def predict(checkpoint: str | os.PathLike, data_file: str | os.PathLike, dt: int
         the sensor, a resume of another run (naming the differences). cmax.mvsec.MvsecFormatError: a data
         file that is not MVSEC-format.
     """
-    dt, out, data_file = check_predict_args(region, dt, out, data_file)
+    dt, out, data_file = check_predict_args(region, dt, out, data_file, frame_step)
     ckpt, ckpt_sha256 = read_checkpoint(checkpoint)  # (the hash of the bytes loaded: a live run may replace the file)
     model = model_from_checkpoint(ckpt, checkpoint).to(device).eval()
     cfg = ckpt["config"]

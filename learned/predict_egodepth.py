@@ -140,7 +140,7 @@ def predict_egodepth(checkpoint: str | os.PathLike, data_file: str | os.PathLike
     network sees them, as in training, and the dense flow and depth are returned on the raw pixel grid
     (:class:`cmax.rectified.RawGrid`: the flow through the maps' Jacobian, the disparity resampled).
     """
-    dt, out, data_file = check_predict_args(region, dt, out, data_file)
+    dt, out, data_file = check_predict_args(region, dt, out, data_file, frame_step)
     ckpt, ckpt_sha256 = read_egodepth_checkpoint(checkpoint)  # (the hash of the bytes loaded, as learned.predict)
     model = egodepth_model_from_checkpoint(ckpt, checkpoint).to(device).eval()
     cfg = ckpt["config"]

@@ -231,3 +231,26 @@ def test_cli_predict_frame_step(setup, tmp_path, capsys):
                      str(tmp_path / "big.h5"), option, str(10 ** 20), "--no-progress"]) == 2
         assert f"{option} {10 ** 20}: must be below 2**63" in capsys.readouterr().err
         assert not (tmp_path / "big.h5").exists()
+
+
+def test_counts_of_the_predictors_are_checked_not_truncated(tmp_path):
+    from learned.predict import check_predict_args, input_count
+
+    data, out = tmp_path / "d.hdf5", tmp_path / "p.h5"
+    assert check_predict_args("crop", 4, out, data, 2)[0] == 4
+    assert check_predict_args("crop", 4.0, out, data)[0] == 4  # (a whole number of frames serves)
+    # (NaN and inf were int()'s raw ValueError / OverflowError)
+    for bad in (0, 2.5, float("nan"), float("inf"), True, "4"):
+        with pytest.raises(ValueError, match=f"dt must be a positive number of frames, got {bad!r}"):
+            check_predict_args("crop", bad, out, data)
+    # (2.5 was truncated to 2 by the frame windows: every second frame, unsaid)
+    for bad in (0, 2.5, True, "2", None):
+        with pytest.raises(ValueError, match=f"frame_step must be an integer >= 1 \\(frames\\), got {bad!r}"):
+            check_predict_args("crop", 1, out, data, bad)
+    # (int() truncated 2.5 to 2 and read "600" as 600)
+    assert input_count({"num_events": 600}, None) == 600 and input_count({"num_events": 600}, np.int64(50)) == 50
+    for bad in (2.5, "600", True, 1, float("nan")):
+        with pytest.raises(ValueError, match=f"num_events must be an integer >= 2, got {bad!r}"):
+            input_count({"num_events": 600}, bad)
+    with pytest.raises(ValueError, match="num_events must be an integer >= 2, got 600.5"):
+        input_count({"num_events": 600.5}, None)
