@@ -18,6 +18,8 @@ from functools import lru_cache
 import numpy as np
 from numba import njit
 
+from .events import _number, _whole_size
+
 __all__ = ["MODELS", "PatchGrid", "PatchSampler"]
 
 MODELS = ("constant", "bilinear")
@@ -25,7 +27,8 @@ MODELS = ("constant", "bilinear")
 
 @dataclass(frozen=True)
 class PatchGrid:
-    """Grid geometry: ``shape`` (H, W) of the image, ``patch_size`` in pixels, ``model``."""
+    """Grid geometry: ``shape`` (H, W) of the image (two positive whole numbers, kept as ints), ``patch_size``
+    in pixels (a finite number >= 1), ``model``."""
 
     shape: tuple[int, int]
     patch_size: float
@@ -34,8 +37,17 @@ class PatchGrid:
     def __post_init__(self) -> None:
         if self.model not in MODELS:
             raise ValueError(f"unknown patch model {self.model!r}; use one of {MODELS}")
-        if not self.patch_size > 0:
-            raise ValueError(f"patch_size must be > 0, got {self.patch_size}")
+        # (a shape of 10.5 rows made a grid for 11 and a dense field that would not reshape, (0, 10) a grid of
+        # one row for no pixel, a string a raw error of the arithmetic)
+        size = _whole_size(self.shape)
+        if size is None:
+            raise ValueError(f"shape must be (H, W), two positive whole numbers, got {self.shape!r}")
+        object.__setattr__(self, "shape", size)
+        # a number of pixels, at least one (1e-9 asked for a grid of 10**10 x 10**10 patches: a MemoryError or a
+        # hang; True was 1 px, "16" a raw comparison error; inf one patch with its centre at infinity)
+        patch = _number(self.patch_size, "patch_size")
+        if not (np.isfinite(patch) and patch >= 1):
+            raise ValueError(f"patch_size must be a finite number of pixels >= 1, got {self.patch_size!r}")
 
     @property
     def grid_shape(self) -> tuple[int, int]:

@@ -535,3 +535,21 @@ def test_events_that_are_not_events_are_named():
     """An (N, 4) array passed as the window was an AttributeError ('no attribute sensor_size')."""
     with pytest.raises(TypeError, match="events must be a cmax.events.Events, got ndarray"):
         PatchFlowSolver((6, 8)).solve(np.zeros((5, 4)), 0.0, 1.0)
+
+
+def test_patch_grid_refuses_a_shape_or_patch_size_that_is_none():
+    """A patch_size of 1e-9 asked for 10**10 x 10**10 patches (a MemoryError or a hang), True was 1 px, "16" a raw
+    comparison error; a shape of 10.5 rows a grid for 11 whose dense field would not reshape."""
+    for bad in (1e-9, 0.5, 0, -16, np.inf, np.nan):
+        with pytest.raises(ValueError, match=f"patch_size must be a finite number of pixels >= 1, got {bad!r}"):
+            PatchGrid((40, 50), bad)
+    for bad in (True, "16", None):
+        with pytest.raises(TypeError, match="patch_size must be a real number"):
+            PatchGrid((40, 50), bad)
+    for bad in ((10.5, 50), (0, 50), (40,), 40, "40x50", (40, 50, 1), (True, 50)):
+        with pytest.raises(ValueError, match=r"shape must be \(H, W\), two positive whole numbers, got "):
+            PatchGrid(bad, 16)
+    grid = PatchGrid(np.array([40, 50]), 16)  # an array serves, kept as a tuple of ints (hashable)
+    assert grid.shape == (40, 50) and grid.grid_shape == (3, 4) and grid == PatchGrid((40, 50), 16.0)
+    assert grid.dense(np.ones((2, 3, 4))).shape == (2, 40, 50)
+    assert PatchGrid((40, 50), 1).grid_shape == (40, 50)
