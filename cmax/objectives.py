@@ -28,6 +28,8 @@ from collections.abc import Callable, Sequence
 import numpy as np
 from numba import njit
 
+from ._arrays import real_f64
+from .events import _number
 from .loss_kernels import _image_shape, splat, splat_vjp, warp
 
 __all__ = [
@@ -45,8 +47,9 @@ __all__ = [
 def _measured_image(image) -> np.ndarray:
     """``image`` as float64; a ValueError unless it is a non-empty (H, W) array (an empty one's measure was 0 / 0:
     NaN with numpy's "Mean of empty slice"; a 1-D one an IndexError of the gradient, a 3-D one measured
-    along its first two axes only)."""
-    img = np.asarray(image, dtype=np.float64)
+    along its first two axes only; a complex one lost its imaginary part, a bool one was measured as 0 / 1: the
+    TypeError of :func:`cmax._arrays.real_f64`)."""
+    img = real_f64(image, "image")
     if img.ndim != 2 or img.size == 0:
         raise ValueError(f"image must be a non-empty (H, W) array, got shape {img.shape}")
     return img
@@ -78,15 +81,22 @@ def gradient_magnitude(image: np.ndarray) -> tuple[float, np.ndarray]:
 
 
 def iwe(x, y, tau, u, v, tau_ref: float, shape: tuple[int, int], p=None) -> np.ndarray:
-    """The image of warped events (H, W) at ``tau_ref``: unsigned, or weighted by ``p`` when given."""
+    """The image of warped events (H, W) at ``tau_ref``: unsigned, or weighted by ``p`` when given (real
+    numbers, the polarity +-1: a bool p weighted the negative events 0, not -1)."""
     xw, yw = warp(x, y, tau, u, v, tau_ref)
-    return splat(xw, yw, shape, weight=None if p is None else np.asarray(p, dtype=np.float64))[0]
+    return splat(xw, yw, shape, weight=_polarity_weight(p))[0]
+
+
+def _polarity_weight(p) -> np.ndarray | None:
+    """The signed IWE's per-event weight: None (unsigned), or ``p`` as float64, a TypeError unless real numbers
+    (a bool polarity read as 0 / 1 dropped the negative events instead of weighting them -1)."""
+    return None if p is None else real_f64(p, "p")
 
 
 def _iwe_objective(measure: Callable[[np.ndarray], tuple[float, np.ndarray]], x, y, tau, u, v,
                    tau_ref: float, shape, p=None):
     tau = np.asarray(tau, dtype=np.float64)
-    weight = None if p is None else np.asarray(p, dtype=np.float64)
+    weight = _polarity_weight(p)
     xw, yw = warp(x, y, tau, u, v, tau_ref)
     image = splat(xw, yw, shape, weight=weight)[0]
     value, d_image = measure(image)
@@ -140,20 +150,21 @@ def gaussian_iwe(x, y, shape: tuple[int, int], sigma: float = 1.0, weight=None) 
     """(H, W) float64 image of points ``(x, y)`` (pixels; x = column), each a Gaussian of ``sigma`` px
     (unit integral, sampled at pixel centres, truncated ``ceil(3 sigma)`` px from the point's nearest
     pixel; weight outside the image is dropped). ``weight``: (N,) per-point weights (default 1)."""
-    x = np.ascontiguousarray(x, dtype=np.float64)
-    y = np.ascontiguousarray(y, dtype=np.float64)
+    x = np.ascontiguousarray(real_f64(x, "x"))  # (complex points lost their imaginary part with a warning)
+    y = np.ascontiguousarray(real_f64(y, "y"))
     if x.ndim != 1 or y.shape != x.shape:
         raise ValueError(f"x and y must be 1-D arrays of one length, got shapes {x.shape} and {y.shape}")
     size = _image_shape(shape)
     if size is None:  # (a float such as 6.7 was truncated, a third entry ignored)
         raise ValueError(f"shape must be positive: two whole numbers (height, width), got {shape!r}")
     h, w = size
+    sigma = _number(sigma, "sigma")  # (a string was np.isfinite's raw TypeError, True 1 px)
     if not (np.isfinite(sigma) and 1e-3 <= sigma <= max(h, w)):
         raise ValueError(f"sigma must be a number of pixels in [0.001, {max(h, w)}] (the image's larger side), "
                          f"got {sigma}")
     if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
         raise ValueError("x and y must be finite")
-    wts = np.ones(x.shape[0]) if weight is None else np.ascontiguousarray(weight, dtype=np.float64)
+    wts = np.ones(x.shape[0]) if weight is None else np.ascontiguousarray(real_f64(weight, "weight"))
     if wts.shape != x.shape:
         raise ValueError(f"weight must have shape {x.shape}, got {wts.shape}")
     if not np.all(np.isfinite(wts)):

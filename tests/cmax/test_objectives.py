@@ -239,3 +239,31 @@ def test_flows_of_another_length_are_refused(name):
     with pytest.raises(ValueError, match=r"^tau must be 1-D"):
         call(x, y, tau[:1], u, v, p)
     call(x, y, tau, u, v, p)  # the right length still runs
+
+
+def test_arrays_that_hold_no_real_numbers_are_named():
+    """A bool polarity was read as 0 / 1 (the negative events dropped from the signed IWE, not weighted -1),
+    complex images and points lost their imaginary parts with only a ComplexWarning."""
+    x, y, tau, u, v, p = _window(11)
+    for call in (lambda q: iwe(x, y, tau, u, v, 0.5, (H, W), q),
+                 lambda q: iwe_variance_loss(x, y, tau, u, v, (H, W), p=q),
+                 lambda q: multi_reference_loss(iwe_gradient_magnitude_loss, x, y, tau, u, v, (H, W), p=q)):
+        with pytest.raises(TypeError, match=r"p must hold real numbers, got bool values"):
+            call(p > 0)
+    img = np.random.default_rng(2).random((H, W))
+    for measure in (image_variance, gradient_magnitude):
+        for bad, kind in ((img + 1j, "complex128"), (img > 0.5, "bool")):
+            with pytest.raises(TypeError, match=f"image must hold real numbers, got {kind} values"):
+                measure(bad)
+    for name in ("x", "y", "weight"):
+        given = {"x": np.zeros(2), "y": np.zeros(2), "weight": np.ones(2), name: np.zeros(2) + 1j}
+        with pytest.raises(TypeError, match=f"{name} must hold real numbers, got complex128 values"):
+            gaussian_iwe(given["x"], given["y"], (4, 4), weight=given["weight"])
+    for bad in ("1", True, None):
+        with pytest.raises(TypeError, match="sigma must be a real number"):
+            gaussian_iwe(np.zeros(2), np.zeros(2), (4, 4), sigma=bad)
+    # the signed IWE of a +-1 polarity as before: the sum of each polarity's image, the negative one subtracted
+    signed = iwe(x, y, tau, u, v, 0.5, (H, W), p)
+    pos, neg = (iwe(x[m], y[m], tau[m], u[m], v[m], 0.5, (H, W)) for m in (p > 0, p < 0))
+    np.testing.assert_allclose(signed, pos - neg, atol=1e-12)
+
