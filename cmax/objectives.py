@@ -117,11 +117,18 @@ def iwe_gradient_magnitude_loss(x, y, tau, u, v, shape: tuple[int, int], tau_ref
 
 def multi_reference_loss(objective: Callable, x, y, tau, u, v, shape: tuple[int, int],
                          tau_refs: Sequence[float] = (0.0, 0.5, 1.0), p=None):
-    """Sum of ``objective`` (one of the IWE losses above) over several reference times."""
+    """Sum of ``objective`` (one of the IWE losses above) over several reference times (at least one, each a
+    finite number: no time gave a loss of 0 and a zero gradient, unsaid)."""
+    try:
+        refs = [_number(t, "tau_refs entry") for t in tau_refs]
+    except TypeError as exc:  # (a scalar: no sequence at all)
+        raise TypeError(f"tau_refs must be a sequence of real numbers, got {tau_refs!r}") from exc
+    if not refs or not all(np.isfinite(refs)):
+        raise ValueError(f"tau_refs must be at least one finite reference time, got {tau_refs!r}")
     total = 0.0
     gu = np.zeros(np.shape(u))
     gv = np.zeros(np.shape(v))
-    for tr in tau_refs:
+    for tr in refs:
         value, a, b = objective(x, y, tau, u, v, shape, tau_ref=tr, p=p)
         total += value
         gu += a

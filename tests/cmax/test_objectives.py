@@ -267,3 +267,16 @@ def test_arrays_that_hold_no_real_numbers_are_named():
     pos, neg = (iwe(x[m], y[m], tau[m], u[m], v[m], 0.5, (H, W)) for m in (p > 0, p < 0))
     np.testing.assert_allclose(signed, pos - neg, atol=1e-12)
 
+
+def test_multi_reference_needs_a_finite_reference_time():
+    """No reference time gave a loss of 0 and a zero gradient, unsaid; NaN a NaN-position error naming xw."""
+    x, y, tau, u, v, _ = _window(12)
+    for bad in ((), [], (0.0, np.nan), (np.inf,)):
+        with pytest.raises(ValueError, match="tau_refs must be at least one finite reference time"):
+            multi_reference_loss(iwe_variance_loss, x, y, tau, u, v, (H, W), tau_refs=bad)
+    for bad in (0.5, ("0.5",), (True,)):
+        with pytest.raises(TypeError, match="tau_refs must be a sequence of real numbers"):
+            multi_reference_loss(iwe_variance_loss, x, y, tau, u, v, (H, W), tau_refs=bad)
+    one = multi_reference_loss(iwe_variance_loss, x, y, tau, u, v, (H, W), tau_refs=np.array([0.25]))
+    want = iwe_variance_loss(x, y, tau, u, v, (H, W), tau_ref=0.25)
+    assert one[0] == want[0] and np.array_equal(one[1], want[1]) and np.array_equal(one[2], want[2])
