@@ -44,6 +44,7 @@ from torch.utils.data import Dataset
 from cmax.mvsec import MvsecData, MvsecFormatError
 from cmax.result_file import read_result, read_window_flow
 
+from ._checks import image_size, is_count
 from .ops import offsets_from_sizes
 from .volume import event_volume
 
@@ -111,12 +112,13 @@ class EventWindowDataset(Dataset):
         self.files = [Path(f) for f in files]
         if not self.files:
             raise ValueError("EventWindowDataset needs at least one file")
-        if int(num_events) < 2:
-            raise ValueError(f"num_events must be >= 2, got {num_events}")
-        if len(crop) != 2 or int(crop[0]) < 1 or int(crop[1]) < 1:
-            raise ValueError(f"crop must be (height, width) with positive sizes, got {crop}")
-        if int(num_bins) < 2:
-            raise ValueError(f"num_bins must be >= 2, got {num_bins}")
+        # integers, not passed through int(): 2.5 events were 2, a crop of 64.7 rows 64, "600" was read as 600 and
+        # NaN was int()'s raw error
+        if not is_count(num_events, 2):
+            raise ValueError(f"num_events must be an integer >= 2, got {num_events!r}")
+        crop = image_size(crop, "crop")
+        if not is_count(num_bins, 2):
+            raise ValueError(f"num_bins must be an integer >= 2, got {num_bins!r}")
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
             raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
         self.num_events = int(num_events)

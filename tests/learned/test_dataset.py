@@ -208,3 +208,18 @@ def test_events_that_are_wrong_throughout_a_file_are_named_as_it_is_opened(sim_f
     with MvsecData(sim_file) as data:  # (an intact file passes; a file with fewer rows than the sample too)
         check_event_sample(data)
         check_event_sample(data, count=10 ** 6)
+
+
+def test_sizes_are_integers_not_truncated(sim_file):
+    """int() took 2.5 events as 2, a crop of 64.7 rows as 64, num_bins 9.5 as 9, and the text "600" as 600."""
+    for bad in (2000.5, "2000", True, 1, float("nan")):
+        with pytest.raises(ValueError, match=f"num_events must be an integer >= 2, got {bad!r}"):
+            EventWindowDataset(sim_file, num_events=bad, crop=CROP)
+    for bad in ((64.7, 96), ("64", 96), (64,), 64, (0, 96), (True, 96)):
+        with pytest.raises(ValueError, match=r"crop must be \(H, W\), two integers >= 1, got "):
+            EventWindowDataset(sim_file, num_events=N, crop=bad)
+    for bad in (9.5, "9", 1, False):
+        with pytest.raises(ValueError, match=f"num_bins must be an integer >= 2, got {bad!r}"):
+            EventWindowDataset(sim_file, num_events=N, crop=CROP, num_bins=bad)
+    ds = EventWindowDataset(sim_file, num_events=np.int64(N), crop=[np.int64(64), 96], num_bins=np.int32(5))
+    assert (ds.num_events, ds.crop, ds.num_bins) == (N, CROP, 5)
