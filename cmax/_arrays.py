@@ -1,25 +1,41 @@
 """Array checks the image and point inputs of several modules share (as :func:`cmax.events._number` for one
-number)."""
+number); ``eval`` uses the same one (:mod:`eval._checks`)."""
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["real_f64"]
+__all__ = ["real_array", "real_f64"]
+
+# what each refused dtype kind would have become, for the message
+_WHY = {
+    "c": " (complex: its imaginary part would be dropped)",
+    "b": " (bool: it would be read as 0 / 1)",
+    "U": " (strings: they would be parsed as numbers)",
+    "S": " (bytes: they would be parsed as numbers)",
+    "O": " (Python objects: None, or numbers numpy does not hold)",
+}
+
+
+def real_array(name: str, a, error: type[Exception] = ValueError, *, allow_bool: bool = False,
+               dtype=np.float64) -> np.ndarray:
+    """``a`` as a numpy array of ``dtype`` (float64 by default; None keeps its own); ``error`` naming ``name``
+    unless it holds real numbers: integers or floats, and bools where ``allow_bool`` (a mask, or event counts).
+
+    ``np.asarray(a, dtype=np.float64)`` took a complex array with only numpy's ComplexWarning (its imaginary part
+    dropped), a bool one as 0 / 1 (a flow, depth, pose, time or image is no flag), numeric strings as numbers
+    (others, and None, were numpy's bare ValueError / TypeError) and a ragged list was numpy's bare
+    "inhomogeneous shape", naming no argument. An h5py dataset is read whole."""
+    try:
+        raw = np.asarray(a)
+    except ValueError as exc:  # (a ragged sequence)
+        raise error(f"{name} must be an array of real numbers, got a ragged {type(a).__name__} ({exc})") from None
+    if raw.dtype.kind not in ("biuf" if allow_bool else "iuf"):
+        raise error(f"{name} must hold real numbers{' (or bools)' if allow_bool else ''}, got {raw.dtype} "
+                    f"values{_WHY.get(raw.dtype.kind, '')}")
+    return raw if dtype is None else raw.astype(dtype, copy=False)
 
 
 def real_f64(a, name: str) -> np.ndarray:
-    """``a`` (an array, nested lists, anything numpy reads) as a float64 array, of any shape; a TypeError
-    naming ``name`` unless it holds real numbers (integers or floats). A complex array lost its imaginary part
-    with only numpy's ComplexWarning, a bool one (a mask) was read as an image of 0 / 1, strings of digits were
-    parsed, and a ragged list was numpy's "inhomogeneous shape" error, naming no argument."""
-    try:
-        arr = np.asarray(a)
-    except ValueError:  # (a ragged sequence)
-        raise TypeError(f"{name} must be an array of real numbers, got a ragged {type(a).__name__}") from None
-    kind = arr.dtype.kind
-    if kind not in "iuf":
-        hint = (" (complex: its imaginary part would be dropped)" if kind == "c" else
-                " (bool: a mask; convert it with .astype(float) where 0 / 1 values are meant)" if kind == "b" else "")
-        raise TypeError(f"{name} must hold real numbers, got {arr.dtype} values{hint}")
-    return arr.astype(np.float64, copy=False)
+    """:func:`real_array` as float64, the TypeError of cmax's image and point inputs."""
+    return real_array(name, a, TypeError)

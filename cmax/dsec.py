@@ -23,6 +23,7 @@ import h5py
 import numpy as np
 
 from .events import Events, EventsError, _sensor_size, from_arrays, time_windows
+from .mvsec import LazyHdf5
 
 __all__ = ["DSEC_SENSOR_SIZE", "DsecEvents", "DsecFormatError", "is_dsec_events"]
 
@@ -51,7 +52,7 @@ def is_dsec_events(f: h5py.File) -> bool:
     return isinstance(group, h5py.Group) and all(isinstance(group.get(k), h5py.Dataset) for k in _KEYS)
 
 
-class DsecEvents:
+class DsecEvents(LazyHdf5):
     """Lazy reader of a DSEC ``events.h5`` (module docstring): an event source for :mod:`cmax.driver`.
 
     Args:
@@ -73,43 +74,16 @@ class DsecEvents:
         self._n = 0
         self._offset_us = 0
 
-    # -- opening, closing, pickling -------------------------------------------------------------------
+    error = DsecFormatError
 
     def open(self) -> DsecEvents:
-        """Open and check the file (done on first use). Returns self."""
-        if self._file is not None:
-            return self
-        if not self.path.is_file():
-            raise DsecFormatError(f"{self.path}: {'no such file' if not self.path.exists() else 'not a regular file'}")
-        _register_filters()
-        try:
-            f = h5py.File(self.path, "r")
-        except OSError as exc:
-            raise DsecFormatError(f"{self.path}: cannot open as HDF5 (not an HDF5 file, or truncated): {exc}") from exc
-        try:
-            self._check(f)
-        except BaseException:
-            f.close()
-            raise
-        self._file = f
-        return self
+        """Open and check the file (done on first use; the Blosc filter registered first where
+        ``hdf5plugin`` is installed). Returns self."""
+        if self._file is None:
+            _register_filters()
+        return super().open()
 
-    def close(self) -> None:
-        if self._file is not None:
-            self._file.close()
-            self._file = None
-
-    def __enter__(self) -> DsecEvents:
-        return self.open()
-
-    def __exit__(self, *exc_info) -> None:
-        self.close()
-
-    def __del__(self) -> None:
-        try:
-            self.close()
-        except Exception:  # interpreter shutdown
-            pass
+    # -- pickling ------------------------------------------------------------------------------------------
 
     def __getstate__(self) -> dict:
         return {"path": str(self.path), "sensor_size": self._requested_size}

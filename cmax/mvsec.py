@@ -114,7 +114,58 @@ def _kind_hint(f: h5py.File) -> str:
     return kind_hint(f, "mvsec_data")
 
 
-class MvsecData:
+class LazyHdf5:
+    """The life of a lazily opened HDF5 reader: opened (and checked by the subclass's ``_check(f)``) on first use
+    or by ``with``, closed and reopened at will, closed when collected. Errors are of the class's ``error``,
+    naming ``self.path``."""
+
+    error: type[Exception] = ValueError
+    path: Path
+    _file: h5py.File | None
+
+    def _check(self, f: h5py.File) -> None:
+        raise NotImplementedError
+
+    def open(self):
+        """Open and check the file (done automatically on first use). Returns self."""
+        if self._file is not None:
+            return self
+        if not self.path.exists():
+            raise self.error(f"{self.path}: no such file")
+        if not self.path.is_file():
+            raise self.error(f"{self.path}: not a regular file")
+        try:
+            f = h5py.File(self.path, "r")
+        except OSError as exc:
+            raise self.error(f"{self.path}: cannot open as HDF5 (not an HDF5 file, or truncated): {exc}") from exc
+        try:
+            self._check(f)
+        except BaseException:
+            f.close()
+            raise
+        self._file = f
+        return self
+
+    def close(self) -> None:
+        """Close the file (it reopens on next use)."""
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+    def __enter__(self):
+        return self.open()
+
+    def __exit__(self, *exc_info) -> None:
+        self.close()
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:  # interpreter shutdown
+            pass
+
+
+class MvsecData(LazyHdf5):
     """Lazy reader of one camera of an MVSEC ``<sequence>_data.hdf5`` file.
 
     The file is opened on first use (or by ``with MvsecData(...) as data``) and checked then: the
@@ -146,46 +197,9 @@ class MvsecData:
         self._sensor_size: tuple[int, int] | None = None
         self._num_events: int | None = None
 
-    # -- opening, closing, pickling -------------------------------------------------------------------
+    error = MvsecFormatError
 
-    def open(self) -> MvsecData:
-        """Open and check the file (done automatically on first use). Returns self."""
-        if self._file is not None:
-            return self
-        if not self.path.exists():
-            raise MvsecFormatError(f"{self.path}: no such file")
-        if not self.path.is_file():
-            raise MvsecFormatError(f"{self.path}: not a regular file")
-        try:
-            f = h5py.File(self.path, "r")
-        except OSError as exc:
-            raise MvsecFormatError(f"{self.path}: cannot open as HDF5 (not an HDF5 file, or truncated): "
-                                   f"{exc}") from exc
-        try:
-            self._check(f)
-        except BaseException:
-            f.close()
-            raise
-        self._file = f
-        return self
-
-    def close(self) -> None:
-        """Close the file (it reopens on next use)."""
-        if self._file is not None:
-            self._file.close()
-            self._file = None
-
-    def __enter__(self) -> MvsecData:
-        return self.open()
-
-    def __exit__(self, *exc_info) -> None:
-        self.close()
-
-    def __del__(self) -> None:
-        try:
-            self.close()
-        except Exception:  # interpreter shutdown
-            pass
+    # -- pickling ------------------------------------------------------------------------------------------
 
     def __getstate__(self) -> dict:
         return {"path": str(self.path), "camera": self.camera, "sensor_size": self._requested_size}

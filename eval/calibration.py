@@ -328,6 +328,17 @@ def distort_equidistant(xn, yn, k) -> tuple[np.ndarray, np.ndarray]:
     return xn * scale, yn * scale
 
 
+def _newton_settings(iterations, tol) -> tuple[int, float]:
+    """The undistortions' ``iterations`` (a whole number >= 1) and ``tol`` (>= 0), else a CalibrationError."""
+    iterations = _number(iterations, "iterations", integer=True)  # (int() truncated 2.7; a string: numpy's error)
+    if iterations < 1:  # (none returned the distorted coordinates as undistorted ones, without a word)
+        raise CalibrationError(f"iterations must be >= 1, got {iterations}")
+    tol = _number(tol, "tol")
+    if not tol >= 0:
+        raise CalibrationError(f"tol must be >= 0, got {tol}")
+    return iterations, tol
+
+
 def undistort_equidistant(xd, yd, k, *, iterations: int = 50,
                           tol: float = 1e-14) -> tuple[np.ndarray, np.ndarray]:
     """Invert :func:`distort_equidistant` by Newton's method on ``theta_d(theta)``.
@@ -341,12 +352,7 @@ def undistort_equidistant(xd, yd, k, *, iterations: int = 50,
         (theta outside [0, pi/2) or a non-increasing distortion curve).
     """
     k = _coeffs(k)
-    iterations = _number(iterations, "iterations", integer=True)  # (int() truncated 2.7; a string: numpy's error)
-    if iterations < 1:  # (none returned the distorted coordinates as undistorted ones, without a word)
-        raise CalibrationError(f"iterations must be >= 1, got {iterations}")
-    tol = _number(tol, "tol")
-    if not tol >= 0:
-        raise CalibrationError(f"tol must be >= 0, got {tol}")
+    iterations, tol = _newton_settings(iterations, tol)
     xd = np.asarray(xd, dtype=np.float64)
     yd = np.asarray(yd, dtype=np.float64)
     theta_d = np.hypot(xd, yd)
@@ -440,12 +446,7 @@ def undistort_radtan(xd, yd, k, *, iterations: int = 50,
         (``d(r a)/dr <= 0``), or where the model's Jacobian is not positive (a spurious preimage).
     """
     k = _radtan_coeffs(k)
-    iterations = _number(iterations, "iterations", integer=True)
-    if iterations < 1:
-        raise CalibrationError(f"iterations must be >= 1, got {iterations}")
-    tol = _number(tol, "tol")
-    if not tol >= 0:
-        raise CalibrationError(f"tol must be >= 0, got {tol}")
+    iterations, tol = _newton_settings(iterations, tol)
     xd = np.asarray(xd, dtype=np.float64)
     yd = np.asarray(yd, dtype=np.float64)
     x, y = xd.copy(), yd.copy()
