@@ -41,6 +41,8 @@ __all__ = [
     "CalibrationError",
     "CameraCalibration",
     "DISTORTION_MODELS",
+    "is_calib_txt",
+    "read_calib_txt",
     "MVSEC_INDOOR_FLYING_LEFT",
     "MVSEC_INDOOR_FLYING_RIGHT",
     "MVSEC_INDOOR_FLYING_STEREO",
@@ -1047,6 +1049,44 @@ def read_camera(yaml_path, cam: str = "cam0") -> CameraCalibration:
     the other camera need not be there (a monocular calibration)."""
     path, data = _camchain_mapping(yaml_path, (cam,))
     return _camera_from_yaml(data[cam], cam, str(path))
+
+
+def is_calib_txt(path) -> bool:
+    """Whether ``path`` is named as the Event Camera Dataset's one-line calibration (``*.txt``), which
+    :func:`read_calib_txt` reads."""
+    return str(path).lower().endswith(".txt")
+
+
+def read_calib_txt(path, sensor_size) -> CameraCalibration:
+    """The Event Camera Dataset's ``calib.txt`` (Mueggler et al. 2017): one line ``fx fy cx cy k1 k2 p1 p2 k3``,
+    the pinhole intrinsics and OpenCV's radial-tangential distortion, here the ``radtan`` model's 5 coefficients
+    (4 numbers: no distortion; 8: Kalibr's 4 coefficients). The file holds no resolution: ``sensor_size`` (H, W),
+    the events'. It holds no rectification either (one camera): a solve completes it as
+    :meth:`CameraCalibration.with_monocular_rectification` says. Errors name the file."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise CalibrationError(f"{path}: cannot read ({exc})") from exc
+    tokens = [t for line in text.splitlines() for t in line.split("#", 1)[0].replace(",", " ").split()]
+    try:
+        values = [float(t) for t in tokens]
+    except ValueError:
+        raise CalibrationError(f"{path}: a calib.txt holds numbers only ('fx fy cx cy k1 k2 p1 p2 k3'), got "
+                               f"{' '.join(tokens)[:80]!r}") from None
+    if len(values) not in (4, 8, 9):
+        raise CalibrationError(f"{path}: a calib.txt holds 'fx fy cx cy k1 k2 p1 p2 k3' (9 numbers; 4 without "
+                               f"distortion, 8 without k3), got {len(values)}")
+    size = _whole_size(sensor_size)
+    if size is None:
+        raise CalibrationError(f"{path}: a calib.txt holds no resolution: give the sensor size (H, W), got "
+                               f"{sensor_size!r}")
+    try:
+        return CameraCalibration(intrinsics=tuple(values[:4]), distortion_model="radtan" if len(values) > 4 else "none",
+                                 distortion_coeffs=values[4:], resolution=(size[1], size[0]),
+                                 rectification_matrix=None, projection_matrix=None)
+    except CalibrationError as exc:
+        raise CalibrationError(f"{path}: {exc}") from exc
 
 
 def read_camchain(yaml_path) -> StereoCalibration:

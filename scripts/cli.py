@@ -240,8 +240,14 @@ GYRO_BIAS_WINDOWS = 32
 
 
 def _camchain_path(calib: str) -> Path:
-    from eval.calibration import CalibrationError, find_camchain
+    """The calibration file of ``--calib``: a camchain yaml (the file, or a folder's), or an Event Camera Dataset
+    ``calib.txt`` as it is."""
+    from eval.calibration import CalibrationError, find_camchain, is_calib_txt
 
+    if is_calib_txt(calib):
+        if not Path(calib).is_file():
+            raise CliError(f"--calib: {calib}: no such calibration file")
+        return Path(calib)
     try:
         return find_camchain(calib)
     except CalibrationError as exc:
@@ -361,7 +367,9 @@ def _egomotion_solver(args, source, config=None):
     from eval.calibration import (
         CalibrationError,
         covering_canvas,
+        is_calib_txt,
         raw_depth_ratio,
+        read_calib_txt,
         read_camchain,
         read_camera,
         rectify_events,
@@ -373,7 +381,12 @@ def _egomotion_solver(args, source, config=None):
     try:
         camera_name = getattr(args, "camera", None) or "left"
         key = "cam1" if camera_name == "right" else "cam0"
-        if args.method == "stereo-egomotion":
+        if is_calib_txt(path):  # (the Event Camera Dataset's calib.txt: one camera, of the events' size)
+            if args.method == "stereo-egomotion":
+                raise CliError(f"--calib {path}: a calib.txt calibrates one camera; --method stereo-egomotion needs "
+                               "a stereo camchain yaml (both cameras' rectification)")
+            calib = _monocular_rectified(read_calib_txt(path, source.sensor_size), "calib.txt")
+        elif args.method == "stereo-egomotion":
             stereo = read_camchain(path)
             _require_stereo_rectification(stereo)
             calib = stereo.left
@@ -1639,7 +1652,7 @@ def _run_baseline(args) -> int:
         training_statistics,
         training_statistics_json,
     )
-    from eval.calibration import CalibrationError, read_camera
+    from eval.calibration import CalibrationError, is_calib_txt, read_calib_txt, read_camera
     from eval.mvsec_gt import MvsecGTError
 
     if Path(args.out).resolve() == Path(args.like).resolve():
@@ -1660,7 +1673,8 @@ def _run_baseline(args) -> int:
     path = _camchain_path(args.calib)
     try:
         key = "cam1" if like.attrs.get("camera") == "right" else "cam0"
-        cam = PinholeCamera.from_calibration(_monocular_rectified(read_camera(path, key), key))
+        entry = (read_calib_txt(path, like.sensor_size) if is_calib_txt(path) else read_camera(path, key))
+        cam = PinholeCamera.from_calibration(_monocular_rectified(entry, "calib.txt" if is_calib_txt(path) else key))
         if args.train_gt is not None:
             stats = training_statistics(args.train_gt)
         else:

@@ -47,6 +47,17 @@ def _span(ts) -> dict:
     return {"count": int(ts.size), "first_s": float(ts[0]), "last_s": float(ts[-1])}
 
 
+def _is_calib_txt(path: Path) -> bool:
+    """Whether a .txt that reads as no events is the Event Camera Dataset's calib.txt (4, 8 or 9 numbers)."""
+    from eval.calibration import CalibrationError, read_calib_txt
+
+    try:
+        read_calib_txt(path, (1, 1))
+        return True
+    except CalibrationError:
+        return False
+
+
 def _event_file(path: Path, time_unit: str | None = None) -> dict:
     import re
 
@@ -55,6 +66,8 @@ def _event_file(path: Path, time_unit: str | None = None) -> dict:
     try:
         ev = load_event_file(path, time_unit=time_unit)
     except EventsError as exc:  # its hint names cmax solve's option: this command has it too
+        if is_event_text(path) and _is_calib_txt(path):
+            return _calibration(path)
         text = re.sub(r"cmax solve --time-unit( \w+)?", lambda m: f"cmax info --time-unit{m[1] or ''}, as for cmax "
                       "solve", str(exc))
         if text == str(exc):
@@ -222,20 +235,34 @@ def _imu_yaml(path: Path) -> dict | None:
 
 
 def _calibration(path: Path) -> dict:
-    from eval.calibration import find_camchain, read_camchain, rectification_shift_px
+    from eval.calibration import (
+        find_camchain,
+        is_calib_txt,
+        parse_simple_yaml,
+        read_calib_txt,
+        read_camchain,
+        read_camera,
+        rectification_shift_px,
+    )
 
     camchain = find_camchain(path)
-    stereo = read_camchain(camchain)
+    if is_calib_txt(camchain):  # (the Event Camera Dataset's: one camera, no resolution)
+        pairs = [("left", read_calib_txt(camchain, (1, 1)))]
+    elif "cam1" in parse_simple_yaml(camchain.read_text(encoding="utf-8"), str(camchain)):
+        stereo = read_camchain(camchain)
+        pairs = [("left", stereo.left), ("right", stereo.right)]
+    else:  # a monocular camchain
+        pairs = [("left", read_camera(camchain, "cam0"))]
     cams = {}
-    for name, cam in (("left", stereo.left), ("right", stereo.right)):
-        if cam is None:
-            continue
-        entry = {"resolution_wh": [int(v) for v in cam.resolution], "intrinsics": [float(v) for v in cam.intrinsics],
+    for name, cam in pairs:
+        entry = {"resolution_wh": None if is_calib_txt(camchain) else [int(v) for v in cam.resolution],
+                 "intrinsics": [float(v) for v in cam.intrinsics], "distortion_model": cam.distortion_model,
+                 "distortion_coeffs": [float(v) for v in cam.distortion_coeffs],
                  "rectified": cam.projection_matrix is not None}
         if name == "right" and cam.projection_matrix is not None:
             p = np.asarray(cam.projection_matrix, dtype=np.float64)
             entry["baseline_m"] = float(-p[0, 3] / p[0, 0]) if p[0, 0] else None
-        shift = rectification_shift_px(cam)  # how far it moves a raw pixel: does a solve need --rectify?
+        shift = None if is_calib_txt(camchain) else rectification_shift_px(cam)  # (does a solve need --rectify?)
         if shift is not None:
             entry["rectification_shift_px"] = {"median": shift[0], "max": shift[1]}
         cams[name] = entry
@@ -454,9 +481,13 @@ def format_info(facts: dict) -> list[str]:
         lines = [f"{path}: calibration ({facts['camchain']}; rectification maps: "
                  f"{', '.join(maps) if maps else 'none'}" + (f"; IMU noise: {', '.join(imu)}" if imu else "") + ")"]
         for cam, e in facts["cameras"].items():
-            w, h = e["resolution_wh"]
+            size = ("the events' size" if e["resolution_wh"] is None
+                    else f"{e['resolution_wh'][0]} x {e['resolution_wh'][1]} px (W x H)")
             fx, fy, cx, cy = e["intrinsics"]
-            lines.append(f"  {cam}: {w} x {h} px (W x H), fx {fx:.2f}, fy {fy:.2f}, cx {cx:.2f}, cy {cy:.2f}; "
+            model = e.get("distortion_model")
+            lines.append(f"  {cam}: {size}, fx {fx:.2f}, fy {fy:.2f}, cx {cx:.2f}, cy {cy:.2f}"
+                         + ("" if model is None else ", no distortion" if model == "none" else f", {model} distortion")
+                         + "; "
                          + ("rectified" if e["rectified"] else "no rectified projection")
                          + (f", baseline {e['baseline_m']:.4f} m" if e.get("baseline_m") is not None else "")
                          + (f"; the rectification moves a raw pixel by {e['rectification_shift_px']['median']:.2f} px "

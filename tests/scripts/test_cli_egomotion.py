@@ -897,3 +897,58 @@ def test_gyro_that_covers_no_window_fails_the_run(sim, tmp_path, capsys):
     rc, _, err = cli(capsys, "solve", data, "--out", tmp_path / "few.h5", "--method", "egomotion", "--calib",
                      sim["calib_dir"], "--no-progress", "--frame-step", 6, "--gyro", "--set", "min_events=100000000")
     assert rc == 0 and "cover none" not in err, err  # no window asked the gyro: nothing said of it
+
+
+def test_the_event_camera_datasets_layout_events_txt_and_calib_txt(sim, tmp_path, capsys):
+    """The Event Camera Dataset's files (events.txt, lines 't x y p' in seconds; calib.txt, one line 'fx fy cx cy
+    k1 k2 p1 p2 k3') solve as the same events in an .npz with the simulator's own calibration: the same angular
+    velocities bit for bit (the ideal pinhole as radtan with zero coefficients, completed as R = identity, P = [K |
+    0]); with --rectify (maps computed from the calibration, which move no pixel here) to 1e-6 rad/s. A calib.txt
+    is one camera: the stereo method refuses it. cmax baseline takes it too."""
+    from cmax.mvsec import MvsecData
+    from eval.calibration import read_camera
+
+    with MvsecData(sim["data"]) as data:
+        ev = data.events(0, data.num_events)
+    h, w = ev.sensor_size
+    txt = tmp_path / "ecd" / "events.txt"
+    txt.parent.mkdir()
+    rows = zip(ev.t.tolist(), ev.x.tolist(), ev.y.tolist(), ev.p.tolist(), strict=True)
+    txt.write_text("".join(f"{t!r} {int(x)} {int(y)} {int(p > 0)}\n" for t, x, y, p in rows))
+    npz = tmp_path / "same.npz"
+    np.savez(npz, t=ev.t, x=ev.x, y=ev.y, p=ev.p, sensor_size=np.array([h, w]))
+    fx, fy, cx, cy = read_camera(sim["camchain"]).intrinsics
+    calib = tmp_path / "ecd" / "calib.txt"
+    calib.write_text(f"{fx!r} {fy!r} {cx!r} {cy!r} 0 0 0 0 0\n")
+    runs = {}
+    for name, events, cal, extra in (("sim", npz, sim["calib_dir"], []), ("ecd", txt, calib, []),
+                                     ("ecd_rectified", txt, calib, ["--rectify"])):
+        out = tmp_path / f"{name}.h5"
+        rc, _, err = cli(capsys, "solve", events, "--out", out, "--method", "rotation", "--calib", cal, "--window-ms",
+                         50, "--sensor-size", h, w, "--no-progress", *extra)
+        assert rc == 0, err
+        assert ("calib.txt has no rectification_matrix / projection_matrix" in err) == name.startswith("ecd"), err
+        runs[name] = read_result(out, load_flow=False)
+    assert runs["sim"].status.count("ok") >= 4 and runs["ecd"].status == runs["sim"].status
+    assert runs["ecd"].attrs["input_format"] == "txt"
+    np.testing.assert_array_equal(runs["ecd"].extras["angular_velocity_rad_per_s"],
+                                  runs["sim"].extras["angular_velocity_rad_per_s"])
+    ok = np.array(runs["sim"].status) == "ok"
+    np.testing.assert_allclose(runs["ecd_rectified"].extras["angular_velocity_rad_per_s"][ok],
+                               runs["sim"].extras["angular_velocity_rad_per_s"][ok], rtol=0, atol=1e-6)
+    rc, _, err = cli(capsys, "solve", txt, "--out", tmp_path / "st.h5", "--method", "stereo-egomotion", "--calib",
+                     calib, "--sensor-size", h, w, "--no-progress")
+    assert rc == 2 and "a calib.txt calibrates one camera; --method stereo-egomotion needs a stereo camchain" in err
+    bases = []
+    for cal in (sim["calib_dir"], calib):
+        base = tmp_path / f"base_{len(bases)}.h5"
+        rc, _, err = cli(capsys, "baseline", "--like", tmp_path / "ecd.h5", "--train-gt", sim["gt"], "--calib", cal,
+                         "--out", base)
+        assert rc == 0, err
+        bases.append(read_result(base))
+    np.testing.assert_array_equal(bases[0].flow_px_per_s, bases[1].flow_px_per_s)
+    for text, message in (("1 2 3", "got 3"), ("a b c d", "numbers only")):
+        calib.write_text(text)
+        rc, _, err = cli(capsys, "solve", txt, "--out", tmp_path / "bad.h5", "--method", "rotation", "--calib", calib,
+                         "--sensor-size", h, w, "--no-progress")
+        assert rc == 2 and str(calib) in err and message in err, err

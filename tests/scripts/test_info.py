@@ -315,3 +315,31 @@ def test_an_npz_of_epoch_nanoseconds_names_the_option_of_info_and_takes_it(tmp_p
     with pytest.raises(SystemExit):
         main(["info", "--time-unit", "fortnights", str(path)])
     assert "invalid choice: 'fortnights'" in capsys.readouterr().err
+
+
+def test_one_camera_calibrations(tmp_path, capsys):
+    """A monocular Kalibr camchain (cam0 alone, radtan, no rectification) and the Event Camera Dataset's calib.txt
+    (9 numbers) are described, not refused as no stereo camchain / no events; a 4-number .txt reads as one event."""
+    yaml = tmp_path / "mono" / "camchain-davis.yaml"
+    yaml.parent.mkdir()
+    yaml.write_text("cam0:\n  camera_model: pinhole\n  distortion_model: radtan\n  distortion_coeffs: [-0.3, 0.1, 0.0, "
+                    "0.001]\n  intrinsics: [199.0, 198.0, 132.0, 110.0]\n  resolution: [240, 180]\n")
+    rc, out, err = cli(capsys, "--json", yaml.parent)
+    assert rc == 0, err
+    facts = json.loads(out)
+    assert list(facts["cameras"]) == ["left"] and facts["cameras"]["left"]["distortion_model"] == "radtan"
+    assert facts["cameras"]["left"]["resolution_wh"] == [240, 180] and not facts["cameras"]["left"]["rectified"]
+    calib = tmp_path / "calib.txt"
+    calib.write_text("199.092366542 198.82882047 132.192071378 110.712660011 -0.368436311798 0.150947243557 "
+                     "-0.000296130534385 -0.000759431726241 0.0\n")
+    rc, out, err = cli(capsys, calib)
+    assert rc == 0, err
+    assert out.splitlines() == [f"{calib}: calibration ({calib}; rectification maps: none)",
+                                "  left: the events' size, fx 199.09, fy 198.83, cx 132.19, cy 110.71, radtan "
+                                "distortion; no rectified projection"]
+    calib.write_text("199.0 198.0 132.0 110.0\n")  # (no distortion: not an event either, its polarity is 110)
+    rc, out, err = cli(capsys, calib)
+    assert rc == 0 and "cx 132.00, cy 110.00, no distortion; no rectified projection" in out, err
+    calib.write_text("0.5 10 20 1\n")  # (an event)
+    rc, out, err = cli(capsys, calib)
+    assert rc == 0 and f"{calib}: events (txt)" in out, err
