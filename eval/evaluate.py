@@ -854,12 +854,19 @@ def _evaluate_egomotion(inp: _Inputs, ks: list[int]) -> dict | None:
     if pts.size < 2:
         return None
     finite = checked_gt_poses(inp.gt_path, pts, poses)
-    w = inp.pred.extras["angular_velocity_rad_per_s"]
-    v = inp.pred.extras.get("linear_velocity")
+    return egomotion_scores([inp.window(k)[:2] for k in ks], ks, inp.pred.extras["angular_velocity_rad_per_s"],
+                            inp.pred.extras.get("linear_velocity"), pts, poses, finite)
+
+
+def egomotion_scores(spans, ks, w, v, pts: np.ndarray, poses: np.ndarray, finite: np.ndarray) -> dict:
+    """ARRE / ARPE of windows ``ks`` (their ``(t0, t1)`` in ``spans``) of a result's angular velocities ``w`` (K, 3)
+    and linear velocities ``v`` (K, 3, or None: a rotation result) against the GT camera poses ``poses``
+    (``T_world_cam``, (P, 4, 4), at ``pts``; ``finite``: :func:`checked_gt_poses`). Windows beyond the poses, with
+    NaN predictions or no finite GT pose around them are not scored. Returns ``{"rotation": ...}`` or
+    ``{"egomotion": ..., "trajectory": ...}`` with ``"per_window"`` (the layout of ``metrics.json``)."""
     r_pred, r_gt, t_pred, t_gt, used, traj, t_used = [], [], [], [], [], [], []
     gt_step_m = []
-    for k in ks:
-        t0, t1, _, _, _ = inp.window(k)
+    for (t0, t1), k in zip(spans, ks, strict=True):
         if not (pts[0] <= t0 and t1 <= pts[-1]):
             continue
         wk = np.asarray(w[k], dtype=np.float64)

@@ -1120,6 +1120,26 @@ def _fmt(value, digits: int) -> str:
     return "n/a" if value is None else f"{value:.{digits}f}"
 
 
+def _print_pose_scores(m: dict) -> None:
+    """The egomotion (ARPE, ARRE) or rotation (ARRE) line of a metrics dict (``cmax evaluate``'s metrics.json,
+    ``cmax evaluate-poses``' scores)."""
+    if "egomotion" in m:
+        e = m["egomotion"]
+        print(f"  egomotion: ARPE {_fmt(e.get('arpe_deg'), 3)} deg, ARRE {_fmt(e.get('arre_rad'), 5)} rad "
+              f"({e.get('arre_norm')} norm) over {e['n_windows']} windows"
+              + (f" (ARPE over {e['arpe_n_windows']}: the others have no translation)" if "arpe_n_windows" in e
+                 else "")
+              + (f"; medians {_fmt(e['arpe_median_deg'], 3)} deg, {_fmt(e['arre_median_rad'], 5)} rad"
+                 if "arpe_median_deg" in e else ""))
+    elif "rotation" in m:
+        e = m["rotation"]
+        print(f"  rotation: ARRE {_fmt(e.get('arre_rad'), 5)} rad ({e.get('arre_norm', 'angle')} norm) over "
+              f"{e['n_windows']} windows"
+              + ("; no ARPE: no window has both a predicted and a GT translation" if "arpe_n_windows" in e
+                 else "")
+              + (f"; median {_fmt(e['arre_median_rad'], 5)} rad" if "arre_median_rad" in e else ""))
+
+
 def _run_evaluate(args) -> int:
     if args.figures < 0:
         raise CliError(f"--figures must be >= 0, got {args.figures}")
@@ -1147,21 +1167,7 @@ def _run_evaluate(args) -> int:
         print(f"{head}: no window could be scored ("
               + (", ".join(f"{k}: {v}" for k, v in sorted(counts.items())) or "the result has no windows") + ")")
         rc = 1
-    if "egomotion" in m:
-        e = m["egomotion"]
-        print(f"  egomotion: ARPE {_fmt(e.get('arpe_deg'), 3)} deg, ARRE {_fmt(e.get('arre_rad'), 5)} rad "
-              f"({e.get('arre_norm')} norm) over {e['n_windows']} windows"
-              + (f" (ARPE over {e['arpe_n_windows']}: the others have no translation)" if "arpe_n_windows" in e
-                 else "")
-              + (f"; medians {_fmt(e['arpe_median_deg'], 3)} deg, {_fmt(e['arre_median_rad'], 5)} rad"
-                 if "arpe_median_deg" in e else ""))
-    elif "rotation" in m:
-        e = m["rotation"]
-        print(f"  rotation: ARRE {_fmt(e.get('arre_rad'), 5)} rad ({e.get('arre_norm', 'angle')} norm) over "
-              f"{e['n_windows']} windows"
-              + ("; no ARPE: no window has both a predicted and a GT translation" if "arpe_n_windows" in e
-                 else "")
-              + (f"; median {_fmt(e['arre_median_rad'], 5)} rad" if "arre_median_rad" in e else ""))
+    _print_pose_scores(m)
     if "depth" in m:
         print("  depth error: " + ", ".join(f"{c} m: {_fmt(v, 3)} m" for c, v in m["depth"].items())
               + (f" ({d['n_negative_pixels_scored_at_0m']} scored pixels of negative depth scored as 0 m)"
@@ -1786,6 +1792,31 @@ def _run_trajectory(args) -> int:
     return 0
 
 
+# -- evaluate-poses ---------------------------------------------------------------------------------------
+
+def _add_evaluate_poses(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--pred", required=True, metavar="RESULT.h5",
+                   help="an egomotion result (cmax solve --method rotation|egomotion|stereo-egomotion)")
+    p.add_argument("--poses", required=True, metavar="POSES.txt",
+                   help="camera poses, one per line 't tx ty tz qx qy qz qw' (TUM format, T_world_cam, quaternion "
+                        "scalar last; the Event Camera Dataset's groundtruth.txt), on the events' clock")
+    p.add_argument("--out", default=None, metavar="SCORES.json", help="also write the scores (per window too) as JSON")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
+
+
+def _run_evaluate_poses(args) -> int:
+    from eval.poses import evaluate_poses
+
+    _out_file(args.out, example="scores.json")
+    _refuse_existing([args.out] if args.out else [], args.overwrite, "evaluate-poses")
+    m = evaluate_poses(args.pred, args.poses, args.out)
+    scored = (m.get("egomotion") or m.get("rotation") or {}).get("n_windows", 0)
+    print(f"cmax evaluate-poses: {args.pred} against {args.poses}: {scored} of {m['n_windows_ok']} ok windows "
+          f"scored ({m['n_windows']} in all)" + (f" -> {args.out}" if args.out else ""))
+    _print_pose_scores(m)
+    return 0 if scored else 1
+
+
 # -- the command table ------------------------------------------------------------------------------------
 
 # -- info -----------------------------------------------------------------------------------------------
@@ -1824,6 +1855,8 @@ COMMANDS = [
      _run_solve),
     ("evaluate", "score a result file against MVSEC ground truth (metrics.json, figures)", _add_evaluate,
      _run_evaluate),
+    ("evaluate-poses", "score an egomotion result against camera poses in a text file (TUM format: ARRE, ARPE)",
+     _add_evaluate_poses, _run_evaluate_poses),
     ("tables", "the paper's result tables from evaluation folders", _add_tables, _run_tables),
     ("simulate", "simulate a scene with exact ground truth, in MVSEC layout", _add_simulate, _run_simulate),
     ("train", "train the flow network (or --model egodepth) without labels (checkpoints, metrics.csv, --resume)",

@@ -952,3 +952,57 @@ def test_the_event_camera_datasets_layout_events_txt_and_calib_txt(sim, tmp_path
         rc, _, err = cli(capsys, "solve", txt, "--out", tmp_path / "bad.h5", "--method", "rotation", "--calib", calib,
                          "--sensor-size", h, w, "--no-progress")
         assert rc == 2 and str(calib) in err and message in err, err
+
+
+def _tum(path, ts, poses):
+    """Poses as a TUM-format text file 't tx ty tz qx qy qz qw' (scipy's quaternion, scalar last)."""
+    from scipy.spatial.transform import Rotation
+
+    q = Rotation.from_matrix(poses[:, :3, :3]).as_quat()
+    path.write_text("# t tx ty tz qx qy qz qw\n" + "".join(
+        " ".join(repr(float(v)) for v in (t, *T[:3, 3], *qk)) + "\n" for t, T, qk in zip(ts, poses, q, strict=True)))
+    return path
+
+
+def test_evaluate_poses_scores_as_evaluate_does_on_the_same_poses(sim, tmp_path, capsys):
+    """``cmax evaluate-poses`` against the GT poses written as a TUM file gives ``cmax evaluate``'s ARRE, window by
+    window (to 1e-9 rad: the text round-trips the poses); errors name the file and line."""
+    from eval.mvsec_gt import MvsecGT
+
+    pred = tmp_path / "rot.h5"
+    rc, _, err = cli(capsys, "solve", sim["data"], "--out", pred, "--method", "rotation", "--calib", sim["calib_dir"],
+                     "--no-progress", "--frame-step", 3)
+    assert rc == 0, err
+    rc, _, err = cli(capsys, "evaluate", "--data", sim["data"], "--gt", sim["gt"], "--pred", pred, "--dt", 1,
+                     "--out", tmp_path / "ev", "--no-progress", "--all-windows", "--figures", 0)
+    assert rc == 0, err
+    m = json.loads((tmp_path / "ev" / "metrics.json").read_text())
+    with MvsecGT(sim["gt"]) as gt:
+        tum = _tum(tmp_path / "groundtruth.txt", gt.pose_ts, gt.poses())
+    out = tmp_path / "scores.json"
+    rc, stdout, err = cli(capsys, "evaluate-poses", "--pred", pred, "--poses", tum, "--out", out)
+    assert rc == 0, err
+    scores = json.loads(out.read_text())
+    n = m["rotation"]["n_windows"]
+    assert n >= 3 and scores["rotation"]["n_windows"] == n
+    assert scores["rotation"]["arre_rad"] == pytest.approx(m["rotation"]["arre_rad"], rel=0, abs=1e-9)
+    mine = {int(k): v["arre_rad"] for k, v in scores["per_window"].items()}
+    theirs = {w["k"]: w["arre_rad"] for w in m["windows"] if "arre_rad" in w}
+    assert mine.keys() == theirs.keys() and all(abs(mine[k] - theirs[k]) < 1e-9 for k in mine)
+    assert f"{n} of " in stdout and "rotation: ARRE" in stdout
+    rc, _, err = cli(capsys, "evaluate-poses", "--pred", pred, "--poses", tum, "--out", out)
+    assert rc == 2 and "exists; pass --overwrite" in err
+    # bad files
+    lines = tum.read_text().splitlines()
+    for text, message in (("\n".join(lines[:1] + [lines[1] + " 7"]), "line 2: expected a pose 't tx ty tz qx qy qz qw' "
+                           "(8 values), got 9"),
+                          ("\n".join([lines[0], lines[2], lines[1]]), "line 3: time"),
+                          ("1 0 0 0 0 0 0 2\n2 0 0 0 0 0 0 1\n", "line 1: the quaternion (qx qy qz qw) has norm 2"),
+                          ("1 0 0 0 0 0 0 1\n", "1 pose(s)")):
+        bad = tmp_path / "bad.txt"
+        bad.write_text(text + "\n")
+        rc, _, err = cli(capsys, "evaluate-poses", "--pred", pred, "--poses", bad)
+        assert rc == 2 and str(bad) in err and message in err, err
+    late = _tum(tmp_path / "late.txt", np.array([1e6, 1e6 + 1.0]), np.tile(np.eye(4), (2, 1, 1)))
+    rc, _, err = cli(capsys, "evaluate-poses", "--pred", pred, "--poses", late)
+    assert rc == 2 and "lies inside: the two are on different clocks" in err, err

@@ -1,0 +1,109 @@
+"""Egomotion scored against camera poses in a text file (the TUM RGB-D benchmark's trajectory format), for
+sequences that are not MVSEC's: ``cmax evaluate-poses``.
+
+The format (Sturm et al. 2012, the TUM RGB-D benchmark; also the Event Camera Dataset's ``groundtruth.txt``,
+Mueggler et al. 2017): one pose per line, ``t tx ty tz qx qy qz qw``, the time in seconds on the events'
+clock, the camera's position in the world frame and its orientation as a unit quaternion (Hamilton, scalar
+last), i.e. ``T_world_cam``; ``#`` starts a comment. The poses must be of the camera's own (optical) frame,
+x right, y down, z forward: a motion-capture body frame needs its hand-eye transform applied first.
+
+A result's windows are scored as ``cmax evaluate`` scores them on MVSEC's ``davis/left/pose``
+(:func:`eval.evaluate.egomotion_scores`): ARRE of the rotation over each window, ARPE of the translation's
+direction, on the ``ok`` windows that lie inside the poses' time span.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from cmax.atomic import write_text_atomic
+from cmax.result_file import read_result
+
+from .evaluate import EvaluationError, checked_gt_poses, egomotion_scores
+
+__all__ = ["QUATERNION_NORM_TOL", "evaluate_poses", "read_tum_poses"]
+
+#: A quaternion whose norm is further than this from 1 is refused (a column out of place, say); closer ones are
+#: normalised (text files round them).
+QUATERNION_NORM_TOL = 1e-3
+
+
+def read_tum_poses(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
+    """``(t (P,) s, T_world_cam (P, 4, 4))`` from a TUM-format trajectory file (module docstring). An
+    :class:`EvaluationError` naming the file (and the line) where it is not one: a line of other than 8 values,
+    a quaternion far from unit length, times not strictly increasing, fewer than two poses."""
+    from scipy.spatial.transform import Rotation
+
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise EvaluationError(f"{path}: cannot read ({exc})") from exc
+    rows, lines = [], []
+    for number, line in enumerate(text.splitlines(), start=1):
+        tokens = line.split("#", 1)[0].replace(",", " ").split()
+        if not tokens:
+            continue
+        if len(tokens) != 8:
+            raise EvaluationError(f"{path}: line {number}: expected a pose 't tx ty tz qx qy qz qw' (8 values), got "
+                                  f"{len(tokens)}: {line.strip()[:80]!r}")
+        try:
+            rows.append([float(v) for v in tokens])
+        except ValueError:
+            raise EvaluationError(f"{path}: line {number}: not numbers: {line.strip()[:80]!r}") from None
+        lines.append(number)
+    if len(rows) < 2:
+        raise EvaluationError(f"{path}: {len(rows)} pose(s); scoring a window needs poses around it (at least 2)")
+    a = np.array(rows)
+    bad = np.flatnonzero(~np.all(np.isfinite(a), axis=1))
+    if bad.size:
+        raise EvaluationError(f"{path}: line {lines[bad[0]]}: holds NaN/inf")
+    steps = np.flatnonzero(~(np.diff(a[:, 0]) > 0))
+    if steps.size:
+        i = int(steps[0])
+        raise EvaluationError(f"{path}: line {lines[i + 1]}: time {a[i + 1, 0]!r} is not after the pose before it "
+                              f"({a[i, 0]!r}): the times must be strictly increasing")
+    norm = np.linalg.norm(a[:, 4:8], axis=1)
+    off = np.flatnonzero(np.abs(norm - 1.0) > QUATERNION_NORM_TOL)
+    if off.size:
+        raise EvaluationError(f"{path}: line {lines[off[0]]}: the quaternion (qx qy qz qw) has norm "
+                              f"{norm[off[0]]:.6g}, not 1: is this 't tx ty tz qx qy qz qw'?")
+    T = np.tile(np.eye(4), (a.shape[0], 1, 1))
+    T[:, :3, :3] = Rotation.from_quat(a[:, 4:8] / norm[:, None]).as_matrix()  # (scalar last, as TUM's)
+    T[:, :3, 3] = a[:, 1:4]
+    return a[:, 0].copy(), T
+
+
+def evaluate_poses(pred_path: str | os.PathLike, poses_path: str | os.PathLike,
+                   out: str | os.PathLike | None = None) -> dict:
+    """ARRE (and, for a 6-DoF result, ARPE) of the ``ok`` windows of the result file ``pred_path`` (an
+    egomotion method's: ``angular_velocity_rad_per_s``) against the TUM-format camera poses ``poses_path``;
+    written as JSON to ``out`` (atomically) when given. Returns ``{"pred", "poses", "n_windows_ok",
+    "rotation" | "egomotion": {...}, "per_window": {k: ...}}``."""
+    pred = read_result(pred_path, load_flow=False)
+    w = pred.extras.get("angular_velocity_rad_per_s")
+    if w is None:
+        raise EvaluationError(f"{pred_path}: no angular_velocity_rad_per_s (a patch-flow result has no egomotion; "
+                              "solve with cmax solve --method rotation|egomotion|stereo-egomotion)")
+    pts, poses = read_tum_poses(poses_path)
+    finite = checked_gt_poses(poses_path, pts, poses)
+    ks = [k for k, status in enumerate(pred.status) if status == "ok"]
+    spans = [(float(pred.t0_s[k]), float(pred.t1_s[k])) for k in ks]
+    inside = [k for k, (t0, t1) in zip(ks, spans, strict=True) if pts[0] <= t0 and t1 <= pts[-1]]
+    if ks and not inside:
+        raise EvaluationError(f"{poses_path}: its poses span {pts[0]!r} to {pts[-1]!r} s, and none of the "
+                              f"{len(ks)} ok windows of {pred_path} ({spans[0][0]!r} to {spans[-1][1]!r} s) lies "
+                              "inside: the two are on different clocks")
+    scores = egomotion_scores(spans, ks, w, pred.extras.get("linear_velocity"), pts, poses, finite)
+    scores.pop("trajectory", None)
+    out_dict = {"pred": str(pred_path), "poses": str(poses_path), "n_windows": len(pred), "n_windows_ok": len(ks),
+                **{k: v for k, v in scores.items() if k != "per_window"},
+                "per_window": {str(k): v for k, v in scores.get("per_window", {}).items()}}
+    if out is not None:
+        import json
+
+        write_text_atomic(Path(out), json.dumps(out_dict, indent=1, allow_nan=False) + "\n")
+    return out_dict
