@@ -24,11 +24,14 @@ gyroscope".
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
+from ._text import read_timed_rows
 from .events import _number
 
-__all__ = ["GyroError", "GyroRotation", "NO_GYRO", "estimate_bias", "still_start"]
+__all__ = ["GyroError", "GyroRotation", "NO_GYRO", "estimate_bias", "read_imu_txt", "still_start"]
 
 #: Status of a window the gyroscope's samples do not cover.
 NO_GYRO = "no_gyro"
@@ -234,3 +237,13 @@ def still_start(gyro, ts, block_s: float = 0.05, min_s: float = 0.2) -> float:
         still = b + 1
     seconds = min(round(still * block_s, 9), float(t[-1] - t[0]))
     return float(seconds) if seconds >= min_s else 0.0
+
+
+def read_imu_txt(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
+    """``(imu (K, 6) [ax, ay, az, gx, gy, gz], t (K,) s)`` from a text file of one sample per line ``t ax ay az gx
+    gy gz`` (the Event Camera Dataset's ``imu.txt``, Mueggler et al. 2017: seconds, m/s^2, rad/s; whitespace or
+    commas, ``#`` comments), the layout :class:`GyroRotation` takes (MVSEC's ``davis/left/imu``). A
+    :class:`GyroError` naming the file and line where it is not one (another column count, text, NaN, times not
+    increasing, fewer than 2 samples)."""
+    a, _ = read_timed_rows(path, "t ax ay az gx gy gz", "IMU sample", GyroError)
+    return a[:, 1:].copy(), a[:, 0].copy()

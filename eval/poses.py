@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cmax._text import read_timed_rows
 from cmax.atomic import write_text_atomic
 from cmax.result_file import read_result
 
@@ -37,35 +38,7 @@ def read_tum_poses(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     a quaternion far from unit length, times not strictly increasing, fewer than two poses."""
     from scipy.spatial.transform import Rotation
 
-    path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise EvaluationError(f"{path}: cannot read ({exc})") from exc
-    rows, lines = [], []
-    for number, line in enumerate(text.splitlines(), start=1):
-        tokens = line.split("#", 1)[0].replace(",", " ").split()
-        if not tokens:
-            continue
-        if len(tokens) != 8:
-            raise EvaluationError(f"{path}: line {number}: expected a pose 't tx ty tz qx qy qz qw' (8 values), got "
-                                  f"{len(tokens)}: {line.strip()[:80]!r}")
-        try:
-            rows.append([float(v) for v in tokens])
-        except ValueError:
-            raise EvaluationError(f"{path}: line {number}: not numbers: {line.strip()[:80]!r}") from None
-        lines.append(number)
-    if len(rows) < 2:
-        raise EvaluationError(f"{path}: {len(rows)} pose(s); scoring a window needs poses around it (at least 2)")
-    a = np.array(rows)
-    bad = np.flatnonzero(~np.all(np.isfinite(a), axis=1))
-    if bad.size:
-        raise EvaluationError(f"{path}: line {lines[bad[0]]}: holds NaN/inf")
-    steps = np.flatnonzero(~(np.diff(a[:, 0]) > 0))
-    if steps.size:
-        i = int(steps[0])
-        raise EvaluationError(f"{path}: line {lines[i + 1]}: time {a[i + 1, 0]!r} is not after the pose before it "
-                              f"({a[i, 0]!r}): the times must be strictly increasing")
+    a, lines = read_timed_rows(path, "t tx ty tz qx qy qz qw", "pose", EvaluationError)
     norm = np.linalg.norm(a[:, 4:8], axis=1)
     off = np.flatnonzero(np.abs(norm - 1.0) > QUATERNION_NORM_TOL)
     if off.size:

@@ -216,6 +216,10 @@ def _add_solve(p: argparse.ArgumentParser) -> None:
                         "by the calibration's T_cam_imu and, with --rectify, its rectification), held fixed: "
                         "only the linear velocity and the depth are solved (cmax.gyro); windows the IMU "
                         "does not cover are flagged no_gyro (a run in which it covers none exits 1)")
+    p.add_argument("--imu", default=None, metavar="IMU.txt",
+                   help="with --gyro: read the gyroscope from a text file of lines 't ax ay az gx gy gz' (seconds on "
+                        "the events' clock, rad/s; the Event Camera Dataset's imu.txt) instead of the MVSEC file's "
+                        "davis/<camera>/imu (any EVENTS input)")
     p.add_argument("--gyro-imu", choices=("left", "right"), default=None,
                    help="with --gyro: the DAVIS whose IMU is read (davis/<gyro-imu>/imu; default the solved "
                         "camera's). Kalibr's camchain-imucam gives every camera's T_cam_imu relative to the one "
@@ -416,7 +420,9 @@ def _egomotion_solver(args, source, config=None):
         attrs = {"solver": config.to_attrs(), "calibration_file": str(path.resolve())}
         gyro, estimate = _gyro_rotation(args, source, calib, camera_name) if args.gyro else (None, {})
         if gyro is not None:
-            attrs["rotation_source"] = {**gyro.settings(), "imu_camera": args.gyro_imu or camera_name, **estimate}
+            where = ({"imu_file": str(Path(args.imu).resolve())} if args.imu is not None
+                     else {"imu_camera": args.gyro_imu or camera_name})
+            attrs["rotation_source"] = {**gyro.settings(), **where, **estimate}
         if args.method == "rotation":
             solver = RotationSolver(cam, config)
         elif args.method == "egomotion":
@@ -478,10 +484,18 @@ def _gyro_rotation(args, source, calib, camera_name: str):
     from cmax.gyro import GyroError, GyroRotation
 
     imu_name = args.gyro_imu or camera_name
-    if not isinstance(source, MvsecData):
-        raise CliError(f"--gyro needs an MVSEC file with the camera's IMU (davis/{imu_name}/imu, imu_ts); "
-                       f"{args.events} is not one")
-    if imu_name == camera_name:
+    if args.imu is not None:
+        from cmax.gyro import read_imu_txt
+
+        try:
+            imu = read_imu_txt(args.imu)
+        except GyroError as exc:
+            raise CliError(f"--imu: {exc}") from exc
+        imu_where = f"--imu {args.imu}"
+    elif not isinstance(source, MvsecData):
+        raise CliError(f"--gyro needs an MVSEC file with the camera's IMU (davis/{imu_name}/imu, imu_ts), or the "
+                       f"IMU's samples in a text file (--imu IMU.txt); {args.events} is not an MVSEC file")
+    elif imu_name == camera_name:
         imu = source.imu()
     else:  # another DAVIS's IMU, on the same clock (MVSEC's cameras are hardware-synchronised)
         try:
@@ -489,6 +503,8 @@ def _gyro_rotation(args, source, calib, camera_name: str):
                 imu = other.imu()
         except MvsecFormatError as exc:
             raise CliError(f"--gyro-imu {imu_name}: {exc}") from exc
+    if args.imu is None:
+        imu_where = f"{source.path}: davis/{imu_name}/imu, imu_ts"
     if imu is None:
         other = "right" if imu_name == "left" else "left"
         hint = (f" (davis/{other}/imu is there: --gyro-imu {other} reads it, for a calibration whose T_cam_imu is "
@@ -534,7 +550,7 @@ def _gyro_rotation(args, source, calib, camera_name: str):
             bias, spread, n = gyro.still_bias(t0, t1)
             gyro = gyro.with_bias(bias)
     except (GyroError, TypeError, ValueError) as exc:
-        raise CliError(f"--gyro: {source.path}: davis/{imu_name}/imu, imu_ts: {exc}") from exc
+        raise CliError(f"--gyro: {imu_where}: {exc}") from exc
     if still:
         print(f"cmax: note: --gyro-bias still: {np.array2string(bias, precision=5)} rad/s (IMU frame), the mean of "
               f"{n} gyro samples over {t0:g}-{t1:g} s (their spread {spread:.4f} rad/s: a camera that moved there "
@@ -744,6 +760,10 @@ def _check_solve_args(args) -> None:
                        "return the gyroscope's rate)")
     if args.gyro_imu is not None and not args.gyro:
         raise CliError("--gyro-imu needs --gyro")
+    if args.imu is not None and not args.gyro:
+        raise CliError("--imu needs --gyro")
+    if args.imu is not None and args.gyro_imu is not None:
+        raise CliError("--imu names the IMU's file; --gyro-imu, an MVSEC file's DAVIS: give one")
     if args.gyro_bias is not None:
         if not args.gyro:
             raise CliError("--gyro-bias needs --gyro")

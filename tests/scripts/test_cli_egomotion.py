@@ -994,8 +994,8 @@ def test_evaluate_poses_scores_as_evaluate_does_on_the_same_poses(sim, tmp_path,
     assert rc == 2 and "exists; pass --overwrite" in err
     # bad files
     lines = tum.read_text().splitlines()
-    for text, message in (("\n".join(lines[:1] + [lines[1] + " 7"]), "line 2: expected a pose 't tx ty tz qx qy qz qw' "
-                           "(8 values), got 9"),
+    for text, message in (("\n".join(lines[:1] + [lines[1] + " 7"]),
+                           "line 2: expected one pose 't tx ty tz qx qy qz qw' (8 values), got 9"),
                           ("\n".join([lines[0], lines[2], lines[1]]), "line 3: time"),
                           ("1 0 0 0 0 0 0 2\n2 0 0 0 0 0 0 1\n", "line 1: the quaternion (qx qy qz qw) has norm 2"),
                           ("1 0 0 0 0 0 0 1\n", "1 pose(s)")):
@@ -1006,3 +1006,52 @@ def test_evaluate_poses_scores_as_evaluate_does_on_the_same_poses(sim, tmp_path,
     late = _tum(tmp_path / "late.txt", np.array([1e6, 1e6 + 1.0]), np.tile(np.eye(4), (2, 1, 1)))
     rc, _, err = cli(capsys, "evaluate-poses", "--pred", pred, "--poses", late)
     assert rc == 2 and "lies inside: the two are on different clocks" in err, err
+
+
+def test_gyro_from_an_imu_text_file(sim, tmp_path, capsys):
+    """``--imu IMU.txt`` (lines 't ax ay az gx gy gz', the Event Camera Dataset's imu.txt) gives the solve the gyro
+    of the MVSEC file's davis/left/imu bit for bit when it holds the same samples, and gives one to an input that
+    has none (an events.txt); its file is recorded; bad files and misuse are one-line errors."""
+    from cmax.mvsec import MvsecData
+
+    with MvsecData(sim["data"]) as d:
+        imu, ts = d.imu()
+        ev = d.events(0, d.num_events)
+    txt_imu = tmp_path / "imu.txt"
+    txt_imu.write_text("".join(" ".join(repr(float(v)) for v in (t, *row)) + "\n" for t, row in zip(ts, imu,
+                                                                                                      strict=True)))
+    runs = {}
+    for name, extra in (("mvsec", []), ("file", ["--imu", txt_imu])):
+        out = tmp_path / f"{name}.h5"
+        rc, _, err = cli(capsys, "solve", sim["data"], "--out", out, "--calib", sim["calib_dir"], "--no-progress",
+                         "--method", "egomotion", "--gyro", "--frame-step", 8, *extra)
+        assert rc == 0, err
+        runs[name] = read_result(out, load_flow=False)
+    assert "ok" in runs["mvsec"].status and runs["file"].status == runs["mvsec"].status
+    np.testing.assert_array_equal(runs["file"].extras["angular_velocity_rad_per_s"],
+                                  runs["mvsec"].extras["angular_velocity_rad_per_s"])
+    np.testing.assert_array_equal(runs["file"].extras["linear_velocity"], runs["mvsec"].extras["linear_velocity"])
+    assert runs["file"].attrs["rotation_source"]["imu_file"] == str(txt_imu.resolve())
+    assert runs["mvsec"].attrs["rotation_source"]["imu_camera"] == "left"
+    # an input without an IMU of its own
+    events = tmp_path / "events.txt"
+    rows = zip(ev.t.tolist(), ev.x.tolist(), ev.y.tolist(), ev.p.tolist(), strict=True)
+    events.write_text("".join(f"{t!r} {int(x)} {int(y)} {int(p > 0)}\n" for t, x, y, p in rows))
+    rc, _, err = cli(capsys, "solve", events, "--out", tmp_path / "txt.h5", "--calib", sim["calib_dir"],
+                     "--sensor-size", *ev.sensor_size, "--no-progress", "--method", "egomotion", "--gyro", "--imu",
+                     txt_imu, "--window-ms", 60)
+    assert rc == 0, err
+    r = read_result(tmp_path / "txt.h5", load_flow=False)
+    ok = np.array(r.status) == "ok"
+    w = r.extras["angular_velocity_rad_per_s"]
+    assert ok.sum() >= 3 and np.all(np.isfinite(w[ok])) and np.abs(w[ok]).max() > 0, r.status
+    for extra, message in ((["--imu", txt_imu], "--imu needs --gyro"),
+                           (["--gyro", "--imu", txt_imu, "--gyro-imu", "left"], "give one")):
+        rc, _, err = cli(capsys, "solve", sim["data"], "--out", tmp_path / "x.h5", "--calib", sim["calib_dir"],
+                         "--no-progress", "--method", "egomotion", *extra)
+        assert rc == 2 and message in err, err
+    bad = tmp_path / "bad_imu.txt"
+    bad.write_text("1 2 3\n")
+    rc, _, err = cli(capsys, "solve", sim["data"], "--out", tmp_path / "x.h5", "--calib", sim["calib_dir"],
+                     "--no-progress", "--method", "egomotion", "--gyro", "--imu", bad)
+    assert rc == 2 and f"--imu: {bad}: line 1: expected one IMU sample 't ax ay az gx gy gz' (7 values), got 3" in err

@@ -1,0 +1,51 @@
+"""Text tables of timed rows (IMU samples, camera poses): one reader, its errors naming the file and line."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["read_timed_rows"]
+
+
+def read_timed_rows(path: str | os.PathLike, layout: str, what: str, error: type[Exception],
+                    min_rows: int = 2) -> tuple[np.ndarray, list[int]]:
+    """``(rows, line numbers)``: the rows of a text file of one ``layout`` per line (e.g. ``"t ax ay az gx gy
+    gz"``: as many values as it has names, the first a time in seconds), values separated by whitespace or
+    commas, ``#`` starting a comment, as a (N, values) float64 array, and each row's line number (for the
+    callers' own checks' errors). ``error`` (naming the file and line, and ``what`` a row is) where a line holds
+    another number of values or text, a value is NaN/inf, the times do not strictly increase, or there are
+    fewer than ``min_rows`` rows."""
+    path = Path(path)
+    n = len(layout.split())
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise error(f"{path}: cannot read ({exc})") from exc
+    rows, lines = [], []
+    for number, line in enumerate(text.splitlines(), start=1):
+        tokens = line.split("#", 1)[0].replace(",", " ").split()
+        if not tokens:
+            continue
+        if len(tokens) != n:
+            raise error(f"{path}: line {number}: expected one {what} '{layout}' ({n} values), got {len(tokens)}: "
+                        f"{line.strip()[:80]!r}")
+        try:
+            rows.append([float(v) for v in tokens])
+        except ValueError:
+            raise error(f"{path}: line {number}: not numbers: {line.strip()[:80]!r}") from None
+        lines.append(number)
+    if len(rows) < min_rows:
+        raise error(f"{path}: {len(rows)} {what}(s); at least {min_rows} are needed (around each window)")
+    a = np.array(rows)
+    bad = np.flatnonzero(~np.all(np.isfinite(a), axis=1))
+    if bad.size:
+        raise error(f"{path}: line {lines[bad[0]]}: holds NaN/inf")
+    steps = np.flatnonzero(~(np.diff(a[:, 0]) > 0))
+    if steps.size:
+        i = int(steps[0])
+        raise error(f"{path}: line {lines[i + 1]}: time {a[i + 1, 0]!r} is not after the one before it "
+                    f"({a[i, 0]!r}): the times must be strictly increasing")
+    return a, lines
