@@ -420,7 +420,7 @@ def _egomotion_solver(args, source, config=None):
         attrs = {"solver": config.to_attrs(), "calibration_file": str(path.resolve())}
         gyro, estimate = _gyro_rotation(args, source, calib, camera_name) if args.gyro else (None, {})
         if gyro is not None:
-            where = ({"imu_file": str(Path(args.imu).resolve())} if args.imu is not None
+            where = ({"imu_file": str(Path(args.imu).resolve())} if getattr(args, "imu", None) is not None
                      else {"imu_camera": args.gyro_imu or camera_name})
             attrs["rotation_source"] = {**gyro.settings(), **where, **estimate}
         if args.method == "rotation":
@@ -484,14 +484,15 @@ def _gyro_rotation(args, source, calib, camera_name: str):
     from cmax.gyro import GyroError, GyroRotation
 
     imu_name = args.gyro_imu or camera_name
-    if args.imu is not None:
+    imu_file = getattr(args, "imu", None)
+    if imu_file is not None:
         from cmax.gyro import read_imu_txt
 
         try:
-            imu = read_imu_txt(args.imu)
+            imu = read_imu_txt(imu_file)
         except GyroError as exc:
             raise CliError(f"--imu: {exc}") from exc
-        imu_where = f"--imu {args.imu}"
+        imu_where = f"--imu {imu_file}"
     elif not isinstance(source, MvsecData):
         raise CliError(f"--gyro needs an MVSEC file with the camera's IMU (davis/{imu_name}/imu, imu_ts), or the "
                        f"IMU's samples in a text file (--imu IMU.txt); {args.events} is not an MVSEC file")
@@ -503,7 +504,7 @@ def _gyro_rotation(args, source, calib, camera_name: str):
                 imu = other.imu()
         except MvsecFormatError as exc:
             raise CliError(f"--gyro-imu {imu_name}: {exc}") from exc
-    if args.imu is None:
+    if imu_file is None:
         imu_where = f"{source.path}: davis/{imu_name}/imu, imu_ts"
     if imu is None:
         other = "right" if imu_name == "left" else "left"

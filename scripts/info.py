@@ -235,10 +235,10 @@ def _imu_yaml(path: Path) -> dict | None:
 
 
 def _calibration(path: Path) -> dict:
+    from eval.calibration import _camchain_mapping as camchain_mapping
     from eval.calibration import (
         find_camchain,
         is_calib_txt,
-        parse_simple_yaml,
         read_calib_txt,
         read_camchain,
         read_camera,
@@ -248,7 +248,7 @@ def _calibration(path: Path) -> dict:
     camchain = find_camchain(path)
     if is_calib_txt(camchain):  # (the Event Camera Dataset's: one camera, no resolution)
         pairs = [("left", read_calib_txt(camchain, (1, 1)))]
-    elif "cam1" in parse_simple_yaml(camchain.read_text(encoding="utf-8"), str(camchain)):
+    elif "cam1" in camchain_mapping(camchain, ("cam0",))[1]:
         stereo = read_camchain(camchain)
         pairs = [("left", stereo.left), ("right", stereo.right)]
     else:  # a monocular camchain
