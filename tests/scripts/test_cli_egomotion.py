@@ -372,6 +372,17 @@ def _plain_kalibr(sim, path: Path, cameras=("cam0",), model="radtan", coeffs=(0.
     return path
 
 
+def _same_baseline(capsys, sim, tmp_path, like, calib) -> None:
+    """``cmax baseline --like LIKE`` gives the same flow with ``calib`` as with the simulator's own calibration."""
+    bases = []
+    for cal in (sim["calib_dir"], calib):
+        base = tmp_path / f"base_{len(bases)}.h5"
+        rc, _, err = cli(capsys, "baseline", "--like", like, "--train-gt", sim["gt"], "--calib", cal, "--out", base)
+        assert rc == 0, err
+        bases.append(read_result(base))
+    np.testing.assert_array_equal(bases[0].flow_px_per_s, bases[1].flow_px_per_s)
+
+
 def test_monocular_methods_take_a_calibration_without_rectification(sim, tmp_path, capsys):
     """A plain Kalibr calibration (no rectification_matrix / projection_matrix; here the simulator's ideal pinhole
     as radtan with zero coefficients) was refused ("the calibration has no rectified projection_matrix"); the
@@ -392,14 +403,7 @@ def test_monocular_methods_take_a_calibration_without_rectification(sim, tmp_pat
     np.testing.assert_array_equal(runs["plain"].extras["angular_velocity_rad_per_s"],
                                   runs["sim"].extras["angular_velocity_rad_per_s"])
     # cmax baseline on such a calibration: the same camera
-    bases = []
-    for calib in (sim["calib_dir"], plain):
-        base = tmp_path / f"base_{len(bases)}.h5"
-        rc, _, err = cli(capsys, "baseline", "--like", tmp_path / "plain.h5", "--train-gt", sim["gt"], "--calib", calib,
-                         "--out", base)
-        assert rc == 0, err
-        bases.append(read_result(base))
-    np.testing.assert_array_equal(bases[0].flow_px_per_s, bases[1].flow_px_per_s)
+    _same_baseline(capsys, sim, tmp_path, tmp_path / "plain.h5", plain)
     # stereo: no baseline is made up
     both = _plain_kalibr(sim, tmp_path / "both" / "camchain-davis.yaml", cameras=("cam0", "cam1"))
     rc, _, err = cli(capsys, "solve", sim["data"], "--out", tmp_path / "st.h5", "--method", "stereo-egomotion",
@@ -939,14 +943,7 @@ def test_the_event_camera_datasets_layout_events_txt_and_calib_txt(sim, tmp_path
     rc, _, err = cli(capsys, "solve", txt, "--out", tmp_path / "st.h5", "--method", "stereo-egomotion", "--calib",
                      calib, "--sensor-size", h, w, "--no-progress")
     assert rc == 2 and "a calib.txt calibrates one camera; --method stereo-egomotion needs a stereo camchain" in err
-    bases = []
-    for cal in (sim["calib_dir"], calib):
-        base = tmp_path / f"base_{len(bases)}.h5"
-        rc, _, err = cli(capsys, "baseline", "--like", tmp_path / "ecd.h5", "--train-gt", sim["gt"], "--calib", cal,
-                         "--out", base)
-        assert rc == 0, err
-        bases.append(read_result(base))
-    np.testing.assert_array_equal(bases[0].flow_px_per_s, bases[1].flow_px_per_s)
+    _same_baseline(capsys, sim, tmp_path, tmp_path / "ecd.h5", calib)
     for text, message in (("1 2 3", "got 3"), ("a b c d", "numbers only")):
         calib.write_text(text)
         rc, _, err = cli(capsys, "solve", txt, "--out", tmp_path / "bad.h5", "--method", "rotation", "--calib", calib,
