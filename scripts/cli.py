@@ -896,6 +896,8 @@ def _is_dsec(path: Path) -> bool:
     to the MVSEC reader, whose errors name what is missing)."""
     from cmax.dsec import is_dsec_events
 
+    if not path.is_file():  # (a named pipe: h5py's open would wait for a writer; the MVSEC reader names it)
+        return False
     try:
         with h5py.File(path, "r") as f:
             return is_dsec_events(f)

@@ -4,9 +4,14 @@ DSEC event files."""
 from __future__ import annotations
 
 import gzip
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import h5py
 import numpy as np
+import pytest
 
 from cmax.result_file import read_result
 from scripts.cli import main
@@ -133,3 +138,22 @@ def test_solve_a_dsec_file_as_the_same_npz(tmp_path, capsys):
     assert main(["info", str(h5)]) == 0
     out = capsys.readouterr().out
     assert out.splitlines()[0] == f"{h5}: DSEC event file" and "3,000 events" in out
+
+
+
+@pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="named pipes")
+def test_a_named_pipe_hdf5_is_named_not_read(tmp_path):
+    """An .hdf5 / .h5 that is a named pipe is the MVSEC reader's "not a regular file", as before DSEC files were
+    read: the probe for DSEC's layout opened it, which waited for a writer for ever (holding the GIL: hence a
+    process of its own here)."""
+    for name in ("pipe.hdf5", "pipe.h5"):
+        pipe = tmp_path / name
+        os.mkfifo(pipe)
+        code = ("import sys; from scripts.cli import main; "
+                f"sys.exit(main(['solve', {str(pipe)!r}, '--out', {str(tmp_path / 'r.h5')!r}, '--no-progress']))")
+        try:
+            done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=30,
+                                  cwd=Path(__file__).resolve().parents[2])
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"cmax solve {name} waited on the named pipe")
+        assert done.returncode == 2 and done.stderr == f"cmax: error: {pipe}: not a regular file\n", done.stderr
