@@ -588,16 +588,23 @@ def is_event_text(path) -> bool:
     return str(path).lower().endswith(TXT_SUFFIXES)
 
 
+def _open_text(path: Path):
+    """``path`` opened as UTF-8 text, through gzip where its name ends ``.gz`` in any case (numpy's own
+    decompression of a name passed to it looks at a lower-case suffix only: "EVENTS.TXT.GZ" was read as text)."""
+    if str(path).lower().endswith(".gz"):
+        return gzip.open(path, "rt", encoding="utf-8", errors="strict")
+    return open(path, encoding="utf-8", errors="strict")
+
+
 def _txt_layout(path: Path) -> tuple[int, tuple[int, int] | None, bool, str | None]:
     """``(skip, header_size, integer_times, delimiter)`` of an event text file: the lines before its first event
     (comments and the optional ``width height`` line), the (height, width) that line states, whether the first
     event's time is written as an integer (no decimal point or exponent), and "," where that event's values are
     separated by commas (None: whitespace). An :class:`EventsError` naming the file and
     line where the layout is none of :func:`load_txt`'s."""
-    opener = gzip.open if str(path).lower().endswith(".gz") else open
     size = None
     try:
-        with opener(path, "rt", encoding="utf-8", errors="strict") as fh:
+        with _open_text(path) as fh:
             for k, line in enumerate(fh):
                 if k >= _TXT_SCAN_LINES:
                     break
@@ -654,8 +661,8 @@ def load_txt(path: str | Path, sensor_size: tuple[int, int] | None = None, *,
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)  # (numpy's "input contained no data")
-            rows = np.loadtxt(path, dtype=dtype, comments="#", delimiter=delimiter, skiprows=skip, ndmin=1,
-                              encoding="utf-8")
+            with _open_text(path) as fh:
+                rows = np.loadtxt(fh, dtype=dtype, comments="#", delimiter=delimiter, skiprows=skip, ndmin=1)
     except ValueError as exc:
         hint = (" (times were read as integers, as the first event's is written: write every time alike)"
                 if integer_times and "int64" in str(exc) else "")

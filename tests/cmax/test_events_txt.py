@@ -102,3 +102,16 @@ def test_files_that_are_no_text(tmp_path):
     (tmp_path / "bad.txt.gz").write_bytes(b"not gzip at all")
     with pytest.raises(EventsError, match="cannot read as an event text file"):
         load_txt(tmp_path / "bad.txt.gz")
+
+
+def test_gzip_whatever_the_case_of_its_name(tmp_path):
+    """A name ending .GZ (or .Gz) is read through gzip as .gz is: numpy's own decompression of a path looks at a
+    lower-case suffix only, and read the compressed bytes as text."""
+    plain = _write(tmp_path / "plain.txt", ["240 180", "0.001 1 2 1", "0.003 5 6 0"])
+    for name in ("EVENTS.TXT.GZ", "events.txt.Gz"):
+        gz = tmp_path / name
+        gz.write_bytes(gzip.compress(plain.read_bytes()))
+        a, b = load_txt(plain), load_event_file(gz)
+        assert b.sensor_size == a.sensor_size == (180, 240) and len(b) == 2
+        for k in "xytp":
+            np.testing.assert_array_equal(getattr(a, k), getattr(b, k))
