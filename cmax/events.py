@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import gzip
 import numbers
+import re
 import warnings
 import zipfile
 from dataclasses import dataclass
@@ -628,6 +629,30 @@ def _txt_layout(path: Path) -> tuple[int, tuple[int, int] | None, bool, str | No
     return -1, size, False, None  # no event line
 
 
+def _bad_txt_line(path: Path, skip: int, integer_times: bool, delimiter: str | None) -> tuple[int, str] | None:
+    """``(line number, text)`` (from 1, in the file) of the first event line after the first ``skip`` lines that
+    is not four values of :func:`load_txt`'s types, for the message of numpy's error; None where every one is
+    (numpy refused the file for another reason) or the file cannot be read again."""
+    try:
+        with _open_text(path) as fh:
+            for k, line in enumerate(fh):
+                body = line.split("#", 1)[0]
+                if k < skip or not body.strip():
+                    continue
+                tokens = [t.strip() for t in body.split(delimiter)]
+                try:
+                    if len(tokens) != 4:
+                        raise ValueError
+                    (int if integer_times else float)(tokens[0])
+                    for token in tokens[1:]:
+                        float(token)
+                except ValueError:
+                    return k + 1, line.strip()
+    except (OSError, EOFError, ValueError):
+        return None
+    return None
+
+
 def txt_time_dtype(path: str | Path) -> np.dtype:
     """The dtype :func:`load_txt` reads the file's times in: int64 where its first event's time is written as an
     integer, else float64 (what decides their default unit, :func:`default_time_unit`). Reads only the lines up
@@ -663,13 +688,18 @@ def load_txt(path: str | Path, sensor_size: tuple[int, int] | None = None, *,
             warnings.simplefilter("ignore", UserWarning)  # (numpy's "input contained no data")
             with _open_text(path) as fh:
                 rows = np.loadtxt(fh, dtype=dtype, comments="#", delimiter=delimiter, skiprows=skip, ndmin=1)
+    except (OSError, EOFError, UnicodeDecodeError) as exc:  # (UnicodeDecodeError is a ValueError: first)
+        raise EventsError(f"{path}: cannot read as an event text file ({type(exc).__name__}: {exc})") from exc
     except ValueError as exc:
         hint = (" (times were read as integers, as the first event's is written: write every time alike)"
                 if integer_times and "int64" in str(exc) else "")
         text = str(exc).split("; use `usecols`")[0].rstrip(".")  # (numpy's hint is for its own callers)
-        raise EventsError(f"{path}: not events 't x y p' (numpy: {text}){hint}") from exc
-    except (OSError, EOFError, UnicodeDecodeError) as exc:
-        raise EventsError(f"{path}: cannot read as an event text file ({type(exc).__name__}: {exc})") from exc
+        line = _bad_txt_line(path, skip, integer_times, delimiter)
+        if line is not None:  # (numpy's "row" counts the rows after the first event's, from 0 or 1 by message)
+            text = re.sub(r" at row \d+(, column \d+)?$", "", text)
+        where = "" if line is None else f"line {line[0]}: "
+        quoted = "" if line is None else f": {line[1][:80]!r}"
+        raise EventsError(f"{path}: {where}not events 't x y p' (numpy: {text}){hint}{quoted}") from exc
     try:
         return from_arrays(rows["x"], rows["y"], rows["t"], rows["p"], sensor_size, time_unit=time_unit)
     except EventsError as exc:

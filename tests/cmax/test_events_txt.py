@@ -115,3 +115,29 @@ def test_gzip_whatever_the_case_of_its_name(tmp_path):
         assert b.sensor_size == a.sensor_size == (180, 240) and len(b) == 2
         for k in "xytp":
             np.testing.assert_array_equal(getattr(a, k), getattr(b, k))
+
+
+@pytest.mark.parametrize(("lines", "where"), [
+    (["# a", "# b", "240 180", "0.1 1 2 1", "", "# c", "0.2 1 x 1"], "line 7: "),
+    (["# a", "10 1 2 1", "20 3 4 0", "20.5 3 4 0"], "line 4: "),
+    (["0.1,1,2,1", "# c", "0.2,1,2"], "line 3: "),
+])
+def test_a_bad_event_line_is_named_by_its_line_in_the_file(tmp_path, lines, where):
+    """numpy's "at row N" counts the rows after the first event's (from 0 in one message, 1 in another): the
+    message names the line in the file, and quotes it, instead."""
+    path = _write(tmp_path / "bad.txt", lines)
+    with pytest.raises(EventsError) as info:
+        load_txt(path)
+    text = str(info.value)
+    assert text.startswith(f"{path}: {where}not events 't x y p' (numpy: ") and " row " not in text, text
+    assert text.endswith(f": {lines[-1]!r}"), text
+
+
+def test_bytes_past_the_first_event_that_are_no_utf8(tmp_path):
+    """Bytes that are no UTF-8 past the first event line are the file's unreadable text (a UnicodeDecodeError is
+    a ValueError, which was taken for numpy's refusal of the events)."""
+    path = tmp_path / "latin1.txt"
+    events = b"".join(b"0.%06d 1 2 1\n" % k for k in range(1000))  # (past the first chunk the layout decodes)
+    path.write_bytes(events + b"# caf\xe9\n0.2 1 2 0\n")
+    with pytest.raises(EventsError, match=r"latin1.txt: cannot read as an event text file \(UnicodeDecodeError"):
+        load_txt(path)

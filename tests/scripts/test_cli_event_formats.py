@@ -81,7 +81,7 @@ def test_bad_text_is_one_line_error(tmp_path, capsys):
     bad = tmp_path / "bad.txt"
     bad.write_text("0.1 1 2 1\n0.2 1 2\n")
     rc, out, err = _run(capsys, bad, "--out", tmp_path / "r.h5")
-    assert rc == 2 and err.count("\n") == 1 and err.startswith(f"cmax: error: {bad}: not events 't x y p'"), err
+    assert rc == 2 and err.count("\n") == 1 and err.startswith(f"cmax: error: {bad}: line 2: not events 't x y p'"), err
     assert not (tmp_path / "r.h5").exists()
 
 
