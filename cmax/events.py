@@ -607,8 +607,10 @@ def _txt_layout(path: Path) -> tuple[int, tuple[int, int] | None, bool, str | No
     try:
         with _open_text(path) as fh:
             for k, line in enumerate(fh):
-                if k >= _TXT_SCAN_LINES:
-                    break
+                if k >= _TXT_SCAN_LINES:  # (not "no events": the file goes on past the lines looked at)
+                    raise EventsError(f"{path}: no event 't x y p' in its first {_TXT_SCAN_LINES} lines (comments, "
+                                      "blank lines and the sensor size line only); put the events after at most "
+                                      f"{_TXT_SCAN_LINES - 1} such lines")
                 tokens = line.split("#", 1)[0].replace(",", " ").split()
                 if not tokens:
                     continue

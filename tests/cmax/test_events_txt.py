@@ -141,3 +141,15 @@ def test_bytes_past_the_first_event_that_are_no_utf8(tmp_path):
     path.write_bytes(events + b"# caf\xe9\n0.2 1 2 0\n")
     with pytest.raises(EventsError, match=r"latin1.txt: cannot read as an event text file \(UnicodeDecodeError"):
         load_txt(path)
+
+
+def test_events_after_more_comment_lines_than_are_scanned(tmp_path):
+    """Events past the lines the layout is looked for in are an error, not a file of no events (which it read as,
+    its events dropped without a word); as many comment lines as are scanned, less one, still read."""
+    from cmax.events import _TXT_SCAN_LINES
+
+    many = _write(tmp_path / "many.txt", ["# header"] * _TXT_SCAN_LINES + ["0.1 1 2 1", "0.2 3 4 0"])
+    with pytest.raises(EventsError, match=f"many.txt: no event 't x y p' in its first {_TXT_SCAN_LINES} lines"):
+        load_txt(many)
+    fewer = _write(tmp_path / "fewer.txt", ["# header"] * (_TXT_SCAN_LINES - 1) + ["0.1 1 2 1", "0.2 3 4 0"])
+    assert len(load_txt(fewer)) == 2
