@@ -22,7 +22,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from .events import Events, EventsError, _sensor_size, from_arrays, time_windows
+from .events import Events, EventsError, _number, _sensor_size, from_arrays, time_windows
 from .mvsec import LazyHdf5
 
 __all__ = ["DSEC_SENSOR_SIZE", "DsecEvents", "DsecFormatError", "is_dsec_events"]
@@ -204,8 +204,9 @@ class DsecEvents(LazyHdf5):
 
     def windows_by_count(self, count: int) -> list[tuple[float, float, int, int]]:
         """Consecutive windows of ``count`` events (the last may be shorter), as ``(t0_s, t1_s, e0, e1)`` with
-        the times of each window's first and last event (:func:`cmax.driver.windows_by_count`'s spans)."""
-        count = int(count)
+        the times of each window's first and last event (:func:`cmax.driver.windows_by_count`'s spans); ``count``
+        an integer, else a TypeError (as :meth:`cmax.events.Events.windows_by_count`: int() took 2.5 as 2)."""
+        count = _number(count, "count", integer=True)
         if count < 1:
             raise DsecFormatError(f"events per window must be >= 1, got {count}")
         out = []

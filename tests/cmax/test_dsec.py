@@ -124,3 +124,15 @@ def test_a_missing_compression_filter_is_said_with_the_advice(tmp_path, monkeypa
     monkeypatch.setattr(dsec, "_register_filters", lambda: False)
     with pytest.raises(DsecFormatError, match=r"events/x: compressed with a filter .*pip install hdf5plugin"):
         src._read_raw("x", 0, 5)
+
+
+def test_windows_by_count_takes_an_integer_as_events_do(tmp_path):
+    """A count of 2.5 events (or True, or a string) is the TypeError of Events.windows_by_count, not 2 events."""
+    arrays = _arrays(20)
+    src, ref = DsecEvents(_write(tmp_path / "events.h5", *arrays)), _reference(*arrays)
+    for bad in (2.5, True, "4"):
+        with pytest.raises(TypeError, match="count must be an integer"):
+            ref.windows_by_count(bad)
+        with pytest.raises(TypeError, match="count must be an integer"):
+            src.windows_by_count(bad)
+    assert src.windows_by_count(np.int64(7)) == [(w.t0_s, w.t1_s, w.e0, w.e1) for w in windows_by_count(ref, 7)]
