@@ -380,7 +380,8 @@ def undistort_equidistant(xd, yd, k, *, iterations: int = 50,
 # -------------------------------------------------------------------- radial-tangential distortion
 
 #: :func:`undistort_radtan` takes a point as inverted where the distortion of its answer is within this of the
-#: distorted point (normalised units: 2e-10 px at f = 200 px); NaN where it is not.
+#: distorted point (normalised units: 2e-10 px at f = 200 px), times the point's distance from the centre beyond 1
+#: (float64's own resolution there); NaN where it is not.
 RADTAN_RESIDUAL_TOL = 1e-12
 
 
@@ -464,7 +465,7 @@ def undistort_radtan(xd, yd, k, *, iterations: int = 50,
             if np.all(~np.isfinite(step) | (step < tol)):
                 break
         fx, fy, jxx, jxy, jyy = _radtan(x, y, k)
-        residual = np.hypot(fx - xd, fy - yd)
+        residual = np.hypot(fx - xd, fy - yd) / np.maximum(1.0, np.hypot(xd, yd))
         bad = (~np.isfinite(x) | ~np.isfinite(y) | ~(residual <= RADTAN_RESIDUAL_TOL)
                | ~(jxx * jyy - jxy * jxy > 0) | ~(x * x + y * y < _radtan_fold_r2(k)))
     return np.where(bad, np.nan, x), np.where(bad, np.nan, y)

@@ -275,3 +275,18 @@ def test_a_singular_projection_matrix_is_refused(tmp_path):
     ok = radtan_cam()  # a rectified camera's is well conditioned
     assert np.linalg.cond(ok.projection_matrix[:, :3]) < 1e4
     assert np.isfinite(rectified_to_raw(ok, 10.0, 20.0)).all()
+
+
+def test_undistort_radtan_far_from_the_centre_is_not_nan_for_float64_rounding():
+    """The residual test is relative beyond a normalised radius of 1: at radii of 1e3 (a long-focal-length crop,
+    or points far outside) float64 leaves residuals of about 1e-16 x 1e3, and an absolute 1e-12 called one of
+    these 1,000 points a failure (NaN)."""
+    from eval.calibration import distort_radtan, undistort_radtan
+
+    rng = np.random.default_rng(0)
+    k = (1e-8, 0.0, 1e-7, -2e-7)
+    xn, yn = rng.uniform(-3e3, 3e3, 1000), rng.uniform(-3e3, 3e3, 1000)
+    x, y = undistort_radtan(*distort_radtan(xn, yn, k), k)
+    assert np.all(np.isfinite(x)) and np.all(np.isfinite(y))
+    np.testing.assert_allclose(x, xn, rtol=1e-12)
+    np.testing.assert_allclose(y, yn, rtol=1e-12)
