@@ -216,12 +216,3 @@ class DsecEvents(LazyHdf5):
                 end = self.time_s(e1 - 1) if e1 > i0 + t.shape[0] else t[e1 - 1 - i0]
                 out.append((float(t[e0 - i0]), float(end), e0, e1))
         return out
-
-    def coordinate_maxima(self) -> tuple[float, float]:
-        """The largest x and y of the file's events (a pass over both arrays), for inferring a sensor size."""
-        mx = my = -np.inf
-        for i0 in range(0, self.num_events, _CHUNK):
-            i1 = min(i0 + _CHUNK, self._n)
-            mx = max(mx, float(self._read_raw("x", i0, i1).max()))
-            my = max(my, float(self._read_raw("y", i0, i1).max()))
-        return mx, my

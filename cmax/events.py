@@ -590,11 +590,12 @@ def is_event_text(path) -> bool:
 
 
 def _open_text(path: Path):
-    """``path`` opened as UTF-8 text, through gzip where its name ends ``.gz`` in any case (numpy's own
-    decompression of a name passed to it looks at a lower-case suffix only: "EVENTS.TXT.GZ" was read as text)."""
+    """``path`` opened as UTF-8 text (a byte-order mark, which some Windows editors write, skipped), through gzip
+    where its name ends ``.gz`` in any case (numpy's own decompression of a name passed to it looks at a
+    lower-case suffix only: "EVENTS.TXT.GZ" was read as text)."""
     if str(path).lower().endswith(".gz"):
-        return gzip.open(path, "rt", encoding="utf-8", errors="strict")
-    return open(path, encoding="utf-8", errors="strict")
+        return gzip.open(path, "rt", encoding="utf-8-sig", errors="strict")
+    return open(path, encoding="utf-8-sig", errors="strict")
 
 
 def _txt_layout(path: Path) -> tuple[int, tuple[int, int] | None, bool, str | None]:

@@ -1012,12 +1012,15 @@ def _camera_from_yaml(entry, cam: str, source: str) -> CameraCalibration:
 
 def find_camchain(calib) -> Path:
     """The camchain YAML of ``calib``: the file itself, or the one ``camchain*.yaml`` (else ``*.yaml`` but
-    Kalibr's IMU noise files, ``imu*.yaml``) of a folder (as the simulator's ``NAME_calib/``). Raises
+    Kalibr's IMU noise files, ``imu*.yaml``) of a folder (as the simulator's ``NAME_calib/``), else the folder's
+    ``calib.txt`` (an Event Camera Dataset sequence's, :func:`read_calib_txt`). Raises
     :class:`CalibrationError` (a ValueError) naming the path."""
     path = Path(calib)
     if path.is_dir():
         found = sorted(path.glob("camchain*.yaml")) or sorted(p for p in path.glob("*.yaml")
                                                               if not p.name.startswith("imu"))
+        if not found and (path / "calib.txt").is_file():  # (an Event Camera Dataset sequence folder)
+            return path / "calib.txt"
         if len(found) != 1:
             raise CalibrationError(f"{path}: expected one camchain*.yaml in the calibration folder, found "
                                    f"{len(found)}")

@@ -341,7 +341,7 @@ def describe(path: str | os.PathLike, time_unit: str | None = None) -> dict:
         elif (path / "checkpoint.pt").is_file():
             facts = {"kind": "training_run", "checkpoint": _checkpoint(path / "checkpoint.pt"),
                      "files": sorted(p.name for p in path.iterdir())}
-        elif any(path.glob("*camchain*.yaml")):
+        elif any(path.glob("*camchain*.yaml")) or (path / "calib.txt").is_file():
             facts = _calibration(path)
         elif (path / "manifest.json").is_file() and path.name.endswith(".parts"):
             facts = _parts(path)
@@ -356,6 +356,8 @@ def describe(path: str | os.PathLike, time_unit: str | None = None) -> dict:
                             "camchain yaml (calibration), part files (an unfinished run) or *_data.hdf5 sequences")
     elif not path.is_file():  # a named pipe or a device: reading it could wait for ever
         raise InfoError(f"{path}: not a regular file or folder")
+    elif path.name.lower() == "calib.txt" and _is_calib_txt(path):  # (the Event Camera Dataset's; 4 numbers
+        facts = _calibration(path)  # would read as one event too)
     elif path.suffix.lower() == ".npz" or is_event_text(path):
         facts = _event_file(path, time_unit)
     elif path.suffix.lower() in (".pt", ".pth"):

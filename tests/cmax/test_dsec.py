@@ -58,7 +58,6 @@ def test_windows_and_events_as_the_same_events_in_memory(tmp_path, monkeypatch, 
         got, exp = src.events(i0, i1), ref.slice_index(i0, min(i1, len(ref)))
         for k in "xytp":
             np.testing.assert_array_equal(getattr(got, k), getattr(exp, k))
-    assert src.coordinate_maxima() == (float(arrays[0].max()), float(arrays[1].max()))
 
 
 def test_no_offset_pickles_and_a_sensor_size(tmp_path):

@@ -153,3 +153,10 @@ def test_events_after_more_comment_lines_than_are_scanned(tmp_path):
         load_txt(many)
     fewer = _write(tmp_path / "fewer.txt", ["# header"] * (_TXT_SCAN_LINES - 1) + ["0.1 1 2 1", "0.2 3 4 0"])
     assert len(load_txt(fewer)) == 2
+
+
+def test_a_byte_order_mark_is_skipped(tmp_path):
+    path = tmp_path / "bom.txt"
+    path.write_bytes(b"\xef\xbb\xbf" + b"240 180\n0.5 1 2 1\n0.6 3 4 0\n")
+    ev = load_txt(path)
+    assert len(ev) == 2 and ev.sensor_size == (180, 240)

@@ -926,7 +926,7 @@ def test_the_event_camera_datasets_layout_events_txt_and_calib_txt(sim, tmp_path
     calib.write_text(f"{fx!r} {fy!r} {cx!r} {cy!r} 0 0 0 0 0\n")
     runs = {}
     for name, events, cal, extra in (("sim", npz, sim["calib_dir"], []), ("ecd", txt, calib, []),
-                                     ("ecd_rectified", txt, calib, ["--rectify"])):
+                                     ("ecd_rectified", txt, calib.parent, ["--rectify"])):  # (the folder too)
         out = tmp_path / f"{name}.h5"
         rc, _, err = cli(capsys, "solve", events, "--out", out, "--method", "rotation", "--calib", cal, "--window-ms",
                          50, "--sensor-size", h, w, "--no-progress", *extra)

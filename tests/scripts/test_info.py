@@ -337,9 +337,15 @@ def test_one_camera_calibrations(tmp_path, capsys):
     assert out.splitlines() == [f"{calib}: calibration ({calib}; rectification maps: none)",
                                 "  left: the events' size, fx 199.09, fy 198.83, cx 132.19, cy 110.71, radtan "
                                 "distortion; no rectified projection"]
+    rc, out, err = cli(capsys, tmp_path)  # (the folder of an Event Camera Dataset sequence)
+    assert rc == 0 and out.splitlines()[0] == f"{tmp_path}: calibration ({calib}; rectification maps: none)", err
     calib.write_text("199.0 198.0 132.0 110.0\n")  # (no distortion: not an event either, its polarity is 110)
     rc, out, err = cli(capsys, calib)
     assert rc == 0 and "cx 132.00, cy 110.00, no distortion; no rectified projection" in out, err
-    calib.write_text("0.5 10 20 1\n")  # (an event)
+    calib.write_text("0.5 10 20 1\n")  # (named calib.txt: a calibration, though it would read as an event)
     rc, out, err = cli(capsys, calib)
-    assert rc == 0 and f"{calib}: events (txt)" in out, err
+    assert rc == 0 and "fx 0.50, fy 10.00" in out, err
+    other = tmp_path / "one_event.txt"
+    other.write_text("0.5 10 20 1\n")
+    rc, out, err = cli(capsys, other)
+    assert rc == 0 and f"{other}: events (txt)" in out, err
