@@ -1840,6 +1840,39 @@ def _run_evaluate_poses(args) -> int:
     return 0 if scored else 1
 
 
+# -- convert ----------------------------------------------------------------------------------------------
+
+def _add_convert(p: argparse.ArgumentParser) -> None:
+    p.add_argument("data", metavar="DATA", help="MVSEC-format *_data.hdf5 (a real one, or cmax simulate's)")
+    p.add_argument("--to", required=True, choices=("ecd", "dsec"),
+                   help="ecd: an Event Camera Dataset folder (events.txt, calib.txt, imu.txt, groundtruth.txt); "
+                        "dsec: a DSEC events.h5")
+    p.add_argument("--out", required=True, metavar="OUT",
+                   help="ecd: the folder to write; dsec: the events.h5 (or a folder to write it in)")
+    p.add_argument("--gt", default=None, metavar="GT", help="ecd: the *_gt.hdf5 whose poses become groundtruth.txt")
+    p.add_argument("--calib", default=None, metavar="DIR_or_YAML",
+                   help="ecd: the calibration whose camera becomes calib.txt (radtan or no distortion)")
+    p.add_argument("--camera", choices=("left", "right"), default="left", help="the camera written (default left)")
+    p.add_argument("--overwrite", action="store_true", help="replace files there already")
+
+
+def _run_convert(args) -> int:
+    from eval.export import ExportError, convert
+
+    out = Path(args.out)
+    if args.to == "ecd":
+        targets = [out / n for n in ("events.txt", "calib.txt", "imu.txt", "groundtruth.txt")]
+    else:
+        targets = [out / "events.h5" if out.suffix.lower() not in (".h5", ".hdf5") else out]
+    _refuse_existing(targets, args.overwrite, "convert")
+    try:
+        written = convert(args.data, args.to, out, gt_path=args.gt, calib=args.calib, camera=args.camera)
+    except ExportError as exc:
+        raise CliError(str(exc)) from exc
+    print(f"cmax convert: {args.data} ({args.camera}) as {args.to}: " + ", ".join(str(p) for p in written))
+    return 0
+
+
 # -- the command table ------------------------------------------------------------------------------------
 
 # -- info -----------------------------------------------------------------------------------------------
@@ -1881,6 +1914,8 @@ COMMANDS = [
     ("evaluate-poses", "score an egomotion result against camera poses in a text file (TUM format: ARRE, ARPE)",
      _add_evaluate_poses, _run_evaluate_poses),
     ("tables", "the paper's result tables from evaluation folders", _add_tables, _run_tables),
+    ("convert", "an MVSEC-format sequence in another dataset's layout (the Event Camera Dataset's, DSEC's)",
+     _add_convert, _run_convert),
     ("simulate", "simulate a scene with exact ground truth, in MVSEC layout", _add_simulate, _run_simulate),
     ("train", "train the flow network (or --model egodepth) without labels (checkpoints, metrics.csv, --resume)",
      _add_train, _run_train),

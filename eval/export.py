@@ -1,0 +1,170 @@
+"""An MVSEC-format sequence (a real one, or the simulator's) written in other datasets' layouts: ``cmax convert``.
+
+* ``ecd``: a folder in the Event Camera Dataset's layout (Mueggler et al. 2017): ``events.txt`` (``t x y p``,
+  seconds on the file's clock, polarity 0 / 1), ``calib.txt`` (``fx fy cx cy k1 k2 p1 p2 k3`` of the camera's
+  calibration entry: radtan, or no distortion), ``imu.txt`` (``t ax ay az gx gy gz``, where the file has the
+  camera's IMU) and ``groundtruth.txt`` (the GT file's camera poses, ``t tx ty tz qx qy qz qw``, TUM's
+  layout, left camera only), the files :func:`cmax.events.load_txt`, :func:`eval.calibration.read_calib_txt`,
+  :func:`cmax.gyro.read_imu_txt` and :func:`eval.poses.read_tum_poses` read back.
+* ``dsec``: a DSEC ``events.h5`` (Gehrig et al. 2021: ``events/x, y`` uint16, ``t`` uint32 microseconds after
+  ``t_offset``, ``p`` uint8, and ``ms_to_idx``), gzip-compressed (DSEC's own files use Blosc, which h5py
+  needs ``hdf5plugin`` for; gzip it reads as it is), which :class:`cmax.dsec.DsecEvents` reads back.
+
+The events are read and written a chunk at a time, each output file atomically (whole or not there). Times in
+``events.h5`` are rounded to the microsecond, DSEC's resolution; ``events.txt`` keeps nanoseconds.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from cmax.atomic import atomic_path
+from cmax.mvsec import MvsecData
+
+__all__ = ["EXPORT_FORMATS", "ExportError", "export_dsec", "export_ecd"]
+
+EXPORT_FORMATS = ("ecd", "dsec")
+#: A calibration whose rectification moves no raw pixel by more than this is written as the undistorted pinhole of
+#: its projection matrix (the simulator's ideal pinhole, which its camchain writes as an equidistant fit: < 0.01 px).
+PINHOLE_SHIFT_PX = 0.01
+_CHUNK = 1 << 21  # events written at once
+
+
+class ExportError(ValueError):
+    """A sequence that cannot be written in the layout asked for (the message says why)."""
+
+
+def _chunks(data: MvsecData):
+    for i0 in range(0, data.num_events, _CHUNK):
+        yield data.events(i0, min(i0 + _CHUNK, data.num_events))
+
+
+def _integer_pixels(ev, path) -> None:
+    if ev.x.size and not (np.all(ev.x == np.round(ev.x)) and np.all(ev.y == np.round(ev.y))):
+        raise ExportError(f"{path}: events off integer pixels (rectified?): these layouts hold raw sensor pixels")
+
+
+def export_ecd(data_path, out_dir, gt_path=None, calib=None, camera: str = "left") -> list[Path]:
+    """The camera's events (and calibration, IMU, GT poses where given / present) as an Event Camera Dataset
+    folder ``out_dir`` (module docstring). Returns the files written."""
+    from cmax.events import EventsError
+
+    out = Path(out_dir)
+    # (the calibration and the poses checked before anything is written)
+    line = None if calib is None else _calib_txt_line(calib, camera)
+    poses = _tum_rows(gt_path) if gt_path is not None and camera == "left" else None
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    with MvsecData(data_path, camera) as data:
+        with atomic_path(out / "events.txt") as tmp, open(tmp, "w", encoding="utf-8") as fh:
+            try:
+                for ev in _chunks(data):
+                    _integer_pixels(ev, data_path)
+                    rows = np.column_stack([ev.t, ev.x, ev.y, (ev.p > 0)])
+                    np.savetxt(fh, rows, fmt=("%.9f", "%d", "%d", "%d"))
+            except EventsError as exc:
+                raise ExportError(str(exc)) from exc
+        written.append(out / "events.txt")
+        imu = data.imu()
+    if line is not None:
+        with atomic_path(out / "calib.txt") as tmp:
+            tmp.write_text(line, encoding="utf-8")
+        written.append(out / "calib.txt")
+    if imu is not None:
+        with atomic_path(out / "imu.txt") as tmp:
+            np.savetxt(tmp, np.column_stack([imu[1], imu[0]]), fmt="%.9f")
+        written.append(out / "imu.txt")
+    if poses is not None:
+        with atomic_path(out / "groundtruth.txt") as tmp:
+            np.savetxt(tmp, poses, fmt="%.9f", header="t tx ty tz qx qy qz qw")
+        written.append(out / "groundtruth.txt")
+    return written
+
+
+def _calib_txt_line(calib, camera: str) -> str:
+    """The ``calib.txt`` line of the camera's calibration entry, or an :class:`ExportError` where it has none."""
+    from eval.calibration import find_camchain, read_camera, rectification_shift_px
+
+    key = "cam1" if camera == "right" else "cam0"
+    cam = read_camera(find_camchain(calib), key)
+    k = np.asarray(cam.distortion_coeffs, dtype=np.float64)
+    shift = rectification_shift_px(cam)
+    if shift is not None and shift[1] <= PINHOLE_SHIFT_PX:
+        # a camera its rectification moves no pixel of (the simulator's pinhole, written as an equidistant fit):
+        # the pinhole of its projection matrix, with no distortion
+        p = np.asarray(cam.projection_matrix, dtype=np.float64)
+        values = (p[0, 0], p[1, 1], p[0, 2], p[1, 2], 0.0, 0.0, 0.0, 0.0, 0.0)
+    elif cam.distortion_model in ("radtan", "none") and (cam.projection_matrix is None or np.allclose(
+            np.asarray(cam.projection_matrix)[:, :3], cam.K, rtol=0, atol=1e-6)):
+        values = (*cam.intrinsics, *np.concatenate([k, np.zeros(5 - k.size)]))
+    else:
+        raise ExportError(f"{calib}: {key} ({cam.distortion_model} distortion, its rectification moving pixels by up "
+                          f"to {shift[1] if shift else float('nan'):.2f} px) has no calib.txt form, which holds a "
+                          "raw pinhole camera with radial-tangential distortion only")
+    return " ".join(repr(float(v)) for v in values) + "\n"
+
+
+def _tum_rows(gt_path) -> np.ndarray:
+    """The GT file's finite camera poses as TUM rows ``t tx ty tz qx qy qz qw``."""
+    from scipy.spatial.transform import Rotation
+
+    from eval.mvsec_gt import MvsecGT
+
+    with MvsecGT(gt_path) as gt:
+        if not gt.has("pose"):
+            raise ExportError(f"{gt_path}: no davis/left/pose to write as groundtruth.txt")
+        ts, poses = gt.pose_ts, gt.poses()
+    finite = np.all(np.isfinite(poses), axis=(1, 2))
+    q = Rotation.from_matrix(poses[finite, :3, :3]).as_quat()  # (scalar last, TUM's order)
+    return np.column_stack([ts[finite], poses[finite, :3, 3], q])
+
+
+def export_dsec(data_path, out_path, camera: str = "left") -> Path:
+    """The camera's events as a DSEC ``events.h5`` at ``out_path`` (module docstring)."""
+    out = Path(out_path)
+    with MvsecData(data_path, camera) as data:
+        n = data.num_events
+        if n == 0:
+            raise ExportError(f"{data_path}: no events to write")
+        t_first = int(np.floor(data.events(0, 1).t[0] * 1e6))
+        span_us = int(np.ceil(data.events(n - 1, n).t[0] * 1e6)) - t_first
+        if span_us >= 2**32:
+            raise ExportError(f"{data_path}: its events span {span_us * 1e-6:.0f} s, beyond the uint32 microseconds "
+                              "of DSEC's events/t (71 minutes)")
+        out.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_path(out) as tmp, h5py.File(tmp, "w") as f:
+            sets = {k: f.create_dataset(f"events/{k}", shape=(n,), dtype=dt, compression="gzip",
+                                        chunks=(min(n, 1 << 16),))
+                    for k, dt in (("x", np.uint16), ("y", np.uint16), ("t", np.uint32), ("p", np.uint8))}
+            # ms_to_idx[ms]: the first event at or after ms milliseconds (DSEC's definition), counted a chunk at a time
+            ms = np.arange(0, span_us // 1000 + 1, dtype=np.int64) * 1000
+            index = np.zeros(ms.shape, np.int64)
+            i0 = 0
+            for ev in _chunks(data):
+                _integer_pixels(ev, data_path)
+                t_us = np.round(ev.t * 1e6).astype(np.int64) - t_first
+                i1 = i0 + len(ev)
+                sets["x"][i0:i1], sets["y"][i0:i1] = ev.x.astype(np.uint16), ev.y.astype(np.uint16)
+                sets["t"][i0:i1], sets["p"][i0:i1] = t_us.astype(np.uint32), (ev.p > 0).astype(np.uint8)
+                index += np.searchsorted(t_us, ms, side="left")
+                i0 = i1
+            f["t_offset"] = np.int64(t_first)
+            f["ms_to_idx"] = index.astype(np.uint64)
+    return out
+
+
+def convert(data_path, fmt: str, out, gt_path=None, calib=None, camera: str = "left") -> list[Path]:
+    """``cmax convert``'s work: :func:`export_ecd` (``out`` a folder) or :func:`export_dsec` (``out`` the
+    ``events.h5``, or a folder to hold one)."""
+    if fmt not in EXPORT_FORMATS:
+        raise ExportError(f"unknown layout {fmt!r}; one of {EXPORT_FORMATS}")
+    if fmt == "ecd":
+        return export_ecd(data_path, out, gt_path, calib, camera)
+    if gt_path is not None or calib is not None:
+        raise ExportError("--gt and --calib apply to --to ecd (a DSEC events.h5 holds events only)")
+    out = Path(out)
+    return [export_dsec(data_path, out / "events.h5" if out.suffix.lower() not in (".h5", ".hdf5") else out, camera)]
+

@@ -1,0 +1,81 @@
+"""``cmax convert`` (``eval.export``): an MVSEC-format sequence in the Event Camera Dataset's and DSEC's layouts,
+read back by this toolkit's own readers of those layouts to the same events, camera, IMU and poses."""
+
+from __future__ import annotations
+
+import h5py
+import numpy as np
+import pytest
+
+import eval.export as export
+from cmax.dsec import DsecEvents
+from cmax.events import load_txt
+from cmax.gyro import read_imu_txt
+from cmax.mvsec import MvsecData
+from eval.calibration import MVSEC_INDOOR_FLYING_STEREO, read_calib_txt, read_camera, write_camchain
+from eval.mvsec_gt import MvsecGT
+from eval.poses import read_tum_poses
+from eval.simulator import simulate
+from scripts.cli import main
+
+
+@pytest.fixture(scope="module")
+def sim(tmp_path_factory):
+    return simulate("rotation", tmp_path_factory.mktemp("sim"), duration_s=0.2, seed=0, progress=False,
+                    camera_scale=0.25)
+
+
+def test_ecd_folder_reads_back(sim, tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(export, "_CHUNK", 1000)  # (several chunks)
+    out = tmp_path / "ecd"
+    assert main(["convert", str(sim["data"]), "--to", "ecd", "--out", str(out), "--gt", str(sim["gt"]), "--calib",
+                 str(sim["calib_dir"])]) == 0
+    assert "events.txt, " in capsys.readouterr().out
+    with MvsecData(sim["data"]) as d:
+        ev, (imu, imu_ts) = d.events(0, d.num_events), d.imu()
+    got = load_txt(out / "events.txt", ev.sensor_size)
+    assert len(got) == len(ev) > 3000
+    for k in "xyp":
+        np.testing.assert_array_equal(getattr(got, k), getattr(ev, k))
+    np.testing.assert_allclose(got.t, ev.t, rtol=0, atol=1e-9)
+    cam = read_calib_txt(out / "calib.txt", ev.sensor_size)
+    p = read_camera(sim["camchain"]).projection_matrix
+    assert cam.intrinsics == (p[0, 0], p[1, 1], p[0, 2], p[1, 2]) and not np.any(cam.distortion_coeffs)
+    rows, ts = read_imu_txt(out / "imu.txt")
+    np.testing.assert_allclose(ts, imu_ts, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(rows, imu, rtol=0, atol=1e-9)
+    pts, poses = read_tum_poses(out / "groundtruth.txt")
+    with MvsecGT(sim["gt"]) as gt:
+        np.testing.assert_allclose(pts, gt.pose_ts, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(poses, gt.poses(), rtol=0, atol=1e-8)
+    # again: refused, then replaced
+    assert main(["convert", str(sim["data"]), "--to", "ecd", "--out", str(out)]) == 2
+    assert "events.txt exists; pass --overwrite" in capsys.readouterr().err
+
+
+def test_dsec_file_reads_back(sim, tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(export, "_CHUNK", 777)
+    assert main(["convert", str(sim["data"]), "--to", "dsec", "--out", str(tmp_path)]) == 0
+    path = tmp_path / "events.h5"
+    with MvsecData(sim["data"]) as d:
+        ev = d.events(0, d.num_events)
+    got = DsecEvents(path, ev.sensor_size).events(0, len(ev))
+    for k in "xyp":
+        np.testing.assert_array_equal(getattr(got, k), getattr(ev, k))
+    np.testing.assert_allclose(got.t, ev.t, rtol=0, atol=0.5e-6 + 1e-9)  # (DSEC's microseconds)
+    with h5py.File(path, "r") as f:
+        t, idx = f["events/t"][:].astype(np.int64), f["ms_to_idx"][:].astype(np.int64)
+    assert idx.size == t[-1] // 1000 + 1
+    for ms, i in enumerate(idx):  # DSEC's definition: t[i] >= ms * 1000 > t[i - 1]
+        assert (i == t.size or t[i] >= ms * 1000) and (i == 0 or t[i - 1] < ms * 1000)
+    assert main(["convert", str(sim["data"]), "--to", "dsec", "--out", str(tmp_path / "x.h5"), "--gt",
+                 str(sim["gt"])]) == 2
+    assert "--gt and --calib apply to --to ecd" in capsys.readouterr().err
+
+
+def test_a_fisheye_has_no_calib_txt(sim, tmp_path, capsys):
+    yaml = write_camchain(tmp_path / "camchain-mvsec.yaml", MVSEC_INDOOR_FLYING_STEREO)
+    rc = main(["convert", str(sim["data"]), "--to", "ecd", "--out", str(tmp_path / "ecd"), "--calib", str(yaml)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "cam0 (equidistant distortion, its rectification moving pixels by up to" in err, err
+    assert "has no calib.txt form" in err and not (tmp_path / "ecd").exists()  # (nothing written)
