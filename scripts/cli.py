@@ -588,12 +588,15 @@ def _estimate_gyro_bias(args, solver, source, windows, min_events: int) -> dict:
     core = _mono_core(solver)
     gyro = core.rotation_source
     picks = np.unique(np.linspace(0, len(windows) - 1, min(GYRO_BIAS_WINDOWS, len(windows))).round().astype(int))
+    picked = [windows[i] if isinstance(windows[i], Window) else Window(*windows[i]) for i in picks]
+    if picked and not any(gyro.covers(w.t0_s, w.t1_s) for w in picked):  # (before solving them: none can be used)
+        raise CliError(f"--gyro-bias auto: the IMU's samples cover none of the {len(picked)} windows it would solve "
+                       f"without the gyro: {_spans_text(gyro, [w.t0_s for w in picked], [w.t1_s for w in picked])}")
     spans, rates = [], []
     core.rotation_source = None
     try:
-        for i in tqdm(picks, desc="gyro bias: solving without the gyro", unit="window", leave=False,
+        for w in tqdm(picked, desc="gyro bias: solving without the gyro", unit="window", leave=False,
                       disable=args.no_progress):
-            w = windows[i] if isinstance(windows[i], Window) else Window(*windows[i])
             rec = solve_window(solver, source, w, tuple(source.sensor_size), min_events, int(args.min_window_events))
             if rec.status == "ok":
                 # the span the rate was solved over (longer than the window with --min-window-events)
@@ -1089,13 +1092,18 @@ def _no_gyro_message(solver, result) -> str:
 
     gyro = _mono_core(solver).rotation_source
     n = sum(st == NO_GYRO for st in result.status)
-    a, b = float(gyro.ts[0]) - gyro.time_shift_s, float(gyro.ts[-1]) - gyro.time_shift_s
-    shift = f" with timeshift_cam_imu {gyro.time_shift_s:g} s" if gyro.time_shift_s else ""
     others = ", the others for their events" if n < len(result) else ""
     return (f"--gyro: the IMU's samples cover none of the windows ({n} of {len(result)} flagged no_gyro{others}): "
-            f"the samples span {a:.6g} to {b:.6g} s{shift}, the windows "
-            f"{float(np.min(result.t0_s)):.6g} to {float(np.max(result.t1_s)):.6g} s (an IMU on another clock, or "
-            "times in other units?)")
+            + _spans_text(gyro, result.t0_s, result.t1_s))
+
+
+def _spans_text(gyro, t0s, t1s) -> str:
+    """The IMU's samples' span and the windows' (``t0s``, ``t1s``), on the camera's clock, for a message saying
+    that the one covers none of the other."""
+    a, b = float(gyro.ts[0]) - gyro.time_shift_s, float(gyro.ts[-1]) - gyro.time_shift_s
+    shift = f" with timeshift_cam_imu {gyro.time_shift_s:g} s" if gyro.time_shift_s else ""
+    return (f"the samples span {a:.6g} to {b:.6g} s{shift}, the windows {float(np.min(t0s)):.6g} to "
+            f"{float(np.max(t1s)):.6g} s (an IMU on another clock, or times in other units?)")
 
 
 def _print_contrast(source, result) -> None:

@@ -901,6 +901,17 @@ def test_gyro_that_covers_no_window_fails_the_run(sim, tmp_path, capsys):
     rc, _, err = cli(capsys, "solve", data, "--out", tmp_path / "few.h5", "--method", "egomotion", "--calib",
                      sim["calib_dir"], "--no-progress", "--frame-step", 6, "--gyro", "--set", "min_events=100000000")
     assert rc == 0 and "cover none" not in err, err  # no window asked the gyro: nothing said of it
+    # --gyro-bias auto: said before its windows are solved without the gyro, not "no window has both a gyro rate
+    # and a vision rate ... (of the N windows solved without the gyro, N were ok)", which named no clock
+    out = tmp_path / "auto.h5"
+    rc, _, err = cli(capsys, "solve", data, "--out", out, "--method", "egomotion", "--calib", sim["calib_dir"],
+                     "--no-progress", "--frame-step", 6, "--gyro", "--gyro-bias", "auto")
+    line = err.strip().splitlines()[-1]
+    assert rc == 2 and line == (f"cmax: error: --gyro-bias auto: the IMU's samples cover none of the {len(res)} "
+                                f"windows it would solve without the gyro: the samples span 2000 to 2000.3 s, the "
+                                f"windows {res.t0_s.min():.6g} to {res.t1_s.max():.6g} s (an IMU on another clock, "
+                                "or times in other units?)"), err
+    assert not out.exists() and not (tmp_path / "auto.h5.parts").exists()
 
 
 def test_the_event_camera_datasets_layout_events_txt_and_calib_txt(sim, tmp_path, capsys):
