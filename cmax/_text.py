@@ -20,8 +20,8 @@ def read_timed_rows(path: str | os.PathLike, layout: str, what: str, error: type
     fewer than ``min_rows`` rows."""
     path = Path(path)
     n = len(layout.split())
-    try:
-        text = path.read_text(encoding="utf-8")
+    try:  # (a UTF-8 byte-order mark, which some Windows editors write, skipped: as in event text files)
+        text = path.read_text(encoding="utf-8-sig")
     except (OSError, UnicodeDecodeError) as exc:
         raise error(f"{path}: cannot read ({exc})") from exc
     rows, lines = [], []

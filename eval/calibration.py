@@ -1068,8 +1068,8 @@ def read_calib_txt(path, sensor_size) -> CameraCalibration:
     the events'. It holds no rectification either (one camera): a solve completes it as
     :meth:`CameraCalibration.with_monocular_rectification` says. Errors name the file."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
+    try:  # (a UTF-8 byte-order mark skipped, as in the dataset's events.txt)
+        text = path.read_text(encoding="utf-8-sig")
     except (OSError, UnicodeDecodeError) as exc:
         raise CalibrationError(f"{path}: cannot read ({exc})") from exc
     tokens = [t for line in text.splitlines() for t in line.split("#", 1)[0].replace(",", " ").split()]

@@ -1,0 +1,36 @@
+"""The readers of an Event Camera Dataset folder's other text files: imu.txt (:func:`cmax.gyro.read_imu_txt`),
+groundtruth.txt (:func:`eval.poses.read_tum_poses`) and calib.txt (:func:`eval.calibration.read_calib_txt`)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from cmax.gyro import read_imu_txt
+from eval.calibration import read_calib_txt
+from eval.poses import read_tum_poses
+
+BOM = "\ufeff"
+
+
+def test_a_byte_order_mark_is_skipped_as_in_event_text(tmp_path):
+    """A file a Windows editor saved with a UTF-8 byte-order mark reads as the same file without it (the event
+    text reader skips one; these read its first value as '\\ufeff0.5', 'not numbers')."""
+    imu = "# t ax ay az gx gy gz\n0.5 0 0 9.81 0.1 0.2 0.3\n0.6 0 0 9.81 0.1 0.2 0.4\n"
+    poses = "0.5 1 2 3 0 0 0 1\n0.6 1 2 4 0 0 0.6 0.8\n"
+    calib = "200 201 86.5 65.5 -0.1 0.01 0.001 0.002 0\n"
+    for name, text, read in (("imu.txt", imu, read_imu_txt), ("groundtruth.txt", poses, read_tum_poses),
+                             ("calib.txt", calib, lambda p: read_calib_txt(p, (130, 173)))):
+        plain, marked = tmp_path / f"plain_{name}", tmp_path / name
+        plain.write_text(text, encoding="utf-8")
+        marked.write_text(BOM + text, encoding="utf-8")
+        assert marked.read_bytes()[:3] == b"\xef\xbb\xbf"
+        a, b = read(plain), read(marked)
+        if name == "calib.txt":
+            for cam in (a, b):
+                np.testing.assert_array_equal(cam.intrinsics, [200.0, 201.0, 86.5, 65.5])
+                np.testing.assert_array_equal(cam.distortion_coeffs, [-0.1, 0.01, 0.001, 0.002, 0.0])
+                assert tuple(cam.resolution) == (173, 130)
+        else:
+            for x, y in zip(a, b, strict=True):
+                np.testing.assert_array_equal(x, y)
+    np.testing.assert_array_equal(read_imu_txt(tmp_path / "imu.txt")[1], [0.5, 0.6])
