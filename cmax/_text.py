@@ -17,9 +17,12 @@ def read_timed_rows(path: str | os.PathLike, layout: str, what: str, error: type
     commas, ``#`` starting a comment, as a (N, values) float64 array, and each row's line number (for the
     callers' own checks' errors). ``error`` (naming the file and line, and ``what`` a row is) where a line holds
     another number of values or text, a value is NaN/inf, the times do not strictly increase, or there are
-    fewer than ``min_rows`` rows."""
+    fewer than ``min_rows`` rows; where the path is not a regular file (a folder, a named pipe) or cannot be
+    read."""
     path = Path(path)
     n = len(layout.split())
+    if path.exists() and not path.is_file():  # (a named pipe: reading it waits for a writer, for ever)
+        raise error(f"{path}: not a regular file")
     try:  # (a UTF-8 byte-order mark, which some Windows editors write, skipped: as in event text files)
         text = path.read_text(encoding="utf-8-sig")
     except (OSError, UnicodeDecodeError) as exc:

@@ -3,7 +3,14 @@ groundtruth.txt (:func:`eval.poses.read_tum_poses`) and calib.txt (:func:`eval.c
 
 from __future__ import annotations
 
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
+import pytest
 
 from cmax.gyro import read_imu_txt
 from eval.calibration import read_calib_txt
@@ -34,3 +41,22 @@ def test_a_byte_order_mark_is_skipped_as_in_event_text(tmp_path):
             for x, y in zip(a, b, strict=True):
                 np.testing.assert_array_equal(x, y)
     np.testing.assert_array_equal(read_imu_txt(tmp_path / "imu.txt")[1], [0.5, 0.6])
+
+
+@pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="named pipes")
+def test_a_named_pipe_is_named_not_read(tmp_path):
+    """``cmax solve --gyro --imu PIPE`` and ``cmax evaluate-poses --poses PIPE`` say "not a regular file" (they
+    opened it and waited for a writer for ever: hence a process of their own here); a folder is named so too."""
+    pipe = tmp_path / "pipe.txt"
+    os.mkfifo(pipe)
+    for name, read in (("read_imu_txt", "from cmax.gyro import read_imu_txt as read"),
+                       ("read_tum_poses", "from eval.poses import read_tum_poses as read")):
+        code = f"{read}\ntry:\n    read({str(pipe)!r})\nexcept ValueError as exc:\n    print(exc)"
+        try:
+            done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=30,
+                                  cwd=Path(__file__).resolve().parents[2])
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"{name} waited on the named pipe")
+        assert done.returncode == 0 and done.stdout == f"{pipe}: not a regular file\n", done.stderr
+    with pytest.raises(ValueError, match=f"^{re.escape(str(tmp_path))}: not a regular file$"):
+        read_tum_poses(tmp_path)
