@@ -1,0 +1,102 @@
+"""eval.poses: the TUM trajectory format's convention (T_world_cam, Hamilton quaternion scalar last) checked
+against quaternions written by hand, and a 6-DoF result's ARRE / ARPE against a reference computed here with
+scipy's matrix exponential."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.linalg import expm
+from scipy.spatial.transform import Rotation
+
+from cmax.result_file import SolveResult, write_result
+from eval.poses import evaluate_poses, read_tum_poses
+
+
+def _quat_xyzw(R: np.ndarray) -> tuple[float, float, float, float]:
+    """The unit quaternion (x, y, z, w) of a rotation matrix, by the textbook formula (not scipy's)."""
+    w = np.sqrt(max(0.0, 1 + R[0, 0] + R[1, 1] + R[2, 2])) / 2
+    x = np.copysign(np.sqrt(max(0.0, 1 + R[0, 0] - R[1, 1] - R[2, 2])) / 2, R[2, 1] - R[1, 2])
+    y = np.copysign(np.sqrt(max(0.0, 1 - R[0, 0] + R[1, 1] - R[2, 2])) / 2, R[0, 2] - R[2, 0])
+    z = np.copysign(np.sqrt(max(0.0, 1 - R[0, 0] - R[1, 1] + R[2, 2])) / 2, R[1, 0] - R[0, 1])
+    return float(x), float(y), float(z), float(w)
+
+
+def _write_tum(path, ts, poses) -> None:
+    path.write_text("# timestamp tx ty tz qx qy qz qw\n" + "".join(
+        " ".join(repr(float(v)) for v in (t, *T[:3, 3], *_quat_xyzw(T[:3, :3]))) + "\n"
+        for t, T in zip(ts, poses, strict=True)))
+
+
+def _twist(w, v) -> np.ndarray:
+    xi = np.zeros((4, 4))
+    xi[:3, :3] = [[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]]
+    xi[:3, 3] = v
+    return xi
+
+
+def test_tum_poses_read_back_as_the_matrices_written(tmp_path):
+    """A 90 deg turn about z written by hand as (0, 0, sin 45, cos 45), scalar last, turns the camera's x axis
+    into the world's y, at the position written; random T_world_cam written with the textbook quaternion read
+    back to 1e-12."""
+    path = tmp_path / "groundtruth.txt"
+    s = float(np.sqrt(0.5))
+    path.write_text(f"0.0 1 2 3 0 0 {s!r} {s!r}\n1.0 0 0 0 0 0 0 1\n")
+    ts, T = read_tum_poses(path)
+    np.testing.assert_allclose(T[0, :3, :3] @ [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], atol=1e-15)
+    np.testing.assert_array_equal(T[0, :3, 3], [1.0, 2.0, 3.0])
+    np.testing.assert_array_equal(T[:, 3], [[0, 0, 0, 1]] * 2)
+    rng = np.random.default_rng(0)
+    poses = np.tile(np.eye(4), (40, 1, 1))
+    poses[:, :3, :3] = Rotation.random(40, random_state=1).as_matrix()
+    poses[:, :3, 3] = rng.normal(size=(40, 3)) * 5
+    _write_tum(path, np.arange(40) * 0.01 + 1000.0, poses)
+    ts, T = read_tum_poses(path)
+    np.testing.assert_array_equal(ts, np.arange(40) * 0.01 + 1000.0)
+    np.testing.assert_allclose(T, poses, rtol=0, atol=1e-12)
+
+
+def test_evaluate_poses_scores_a_6dof_result_as_a_reference(tmp_path):
+    """A camera moving at a constant body twist, its poses T(t) = T0 expm(t Xi) written as TUM: a result holding
+    that twist scores ARRE and ARPE 0; one whose twist is off scores each window's angle of R_pred^T R_gt and of
+    the two translations (expm of the twists). A window not ok, and one past the poses, are not scored."""
+    w, v = np.array([0.3, -0.2, 0.5]), np.array([1.0, 0.2, -0.4])
+    T0 = np.eye(4)
+    T0[:3, :3] = Rotation.from_rotvec([0.4, -1.1, 0.3]).as_matrix()
+    T0[:3, 3] = [2.0, -1.0, 0.5]
+    ts = 100.0 + 0.05 * np.arange(12)
+    poses = np.array([T0 @ expm((t - ts[0]) * _twist(w, v)) for t in ts])
+    gt_txt = tmp_path / "groundtruth.txt"
+    _write_tum(gt_txt, ts, poses)
+    t0, t1 = ts[:-1], ts[1:]
+    t0, t1 = np.append(t0, ts[-1]), np.append(t1, ts[-1] + 0.05)  # the last window ends past the poses
+    k = t0.size
+    rng = np.random.default_rng(2)
+    dw, dv = rng.normal(size=(k, 3)) * 0.05, rng.normal(size=(k, 3)) * 0.3
+    status = ["ok"] * k
+    status[3] = "no_motion"
+    for name, ws, vs in (("exact", np.tile(w, (k, 1)), np.tile(v, (k, 1))), ("off", w + dw, v + dv)):
+        pred = tmp_path / f"{name}.h5"
+        write_result(pred, SolveResult(t0, t1, np.zeros((k, 2, 2, 2), np.float32), np.ones(k), np.full(k, 0.5),
+                                       np.zeros(k), np.zeros(k, np.int64), np.full(k, 100, np.int64), tuple(status),
+                                       (2, 2), extras={"angular_velocity_rad_per_s": ws, "linear_velocity": vs},
+                                       attrs={"method": "egomotion"}))
+        m = evaluate_poses(pred, gt_txt)
+        scored = [i for i in range(k - 1) if i != 3]
+        assert sorted(int(i) for i in m["per_window"]) == scored and m["egomotion"]["n_windows"] == len(scored)
+        arre, arpe = [], []
+        for i in scored:  # the reference: each window's relative poses by the matrix exponential
+            rel_gt = np.linalg.inv(poses[i]) @ poses[i + 1]
+            rel_pred = expm((t1[i] - t0[i]) * _twist(ws[i], vs[i]))
+            cos_r = (np.trace(rel_pred[:3, :3].T @ rel_gt[:3, :3]) - 1) / 2
+            a, b = rel_pred[:3, 3], rel_gt[:3, 3]
+            arre.append(np.arccos(np.clip(cos_r, -1, 1)))
+            arpe.append(np.degrees(np.arccos(np.clip(a @ b / np.linalg.norm(a) / np.linalg.norm(b), -1, 1))))
+            assert m["per_window"][str(i)]["arre_rad"] == pytest.approx(arre[-1], abs=1e-7)
+            assert m["per_window"][str(i)]["arpe_deg"] == pytest.approx(arpe[-1], abs=1e-5)
+        if name == "exact":
+            assert m["egomotion"]["arre_rad"] < 1e-7 and m["egomotion"]["arpe_deg"] < 1e-5, m["egomotion"]
+        else:
+            assert min(arre) > 1e-3 and min(arpe) > 0.5
+            assert m["egomotion"]["arre_rad"] == pytest.approx(np.mean(arre), abs=1e-9)
+            assert m["egomotion"]["arpe_deg"] == pytest.approx(np.mean(arpe), abs=1e-7)
