@@ -49,6 +49,6 @@ def read_timed_rows(path: str | os.PathLike, layout: str, what: str, error: type
     steps = np.flatnonzero(~(np.diff(a[:, 0]) > 0))
     if steps.size:
         i = int(steps[0])
-        raise error(f"{path}: line {lines[i + 1]}: time {a[i + 1, 0]!r} is not after the one before it "
-                    f"({a[i, 0]!r}): the times must be strictly increasing")
+        raise error(f"{path}: line {lines[i + 1]}: time {float(a[i + 1, 0])!r} is not after the one before it "
+                    f"({float(a[i, 0])!r}): the times must be strictly increasing")  # (float: numpy's repr)
     return a, lines

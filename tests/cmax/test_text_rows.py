@@ -60,3 +60,16 @@ def test_a_named_pipe_is_named_not_read(tmp_path):
         assert done.returncode == 0 and done.stdout == f"{pipe}: not a regular file\n", done.stderr
     with pytest.raises(ValueError, match=f"^{re.escape(str(tmp_path))}: not a regular file$"):
         read_tum_poses(tmp_path)
+
+
+def test_times_out_of_order_are_quoted_as_numbers(tmp_path):
+    """The two times of a step back are written as numbers, not as numpy's repr ("time np.float64(0.5) is not
+    after the one before it (np.float64(1.0))")."""
+    imu, poses = tmp_path / "imu.txt", tmp_path / "groundtruth.txt"
+    imu.write_text("1.0 0 0 9.81 0 0 0\n0.5 0 0 9.81 0 0 0\n")
+    poses.write_text("# t tx ty tz qx qy qz qw\n1.0 0 0 0 0 0 0 1\n1.0 0 0 0 0 0 0 1\n")
+    for read, path, line, times in ((read_imu_txt, imu, 2, "0.5 is not after the one before it (1.0)"),
+                                    (read_tum_poses, poses, 3, "1.0 is not after the one before it (1.0)")):
+        with pytest.raises(ValueError) as info:
+            read(path)
+        assert str(info.value) == f"{path}: line {line}: time {times}: the times must be strictly increasing"

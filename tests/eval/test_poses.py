@@ -10,6 +10,7 @@ from scipy.linalg import expm
 from scipy.spatial.transform import Rotation
 
 from cmax.result_file import SolveResult, write_result
+from eval.evaluate import EvaluationError
 from eval.poses import evaluate_poses, read_tum_poses
 
 
@@ -100,3 +101,22 @@ def test_evaluate_poses_scores_a_6dof_result_as_a_reference(tmp_path):
             assert min(arre) > 1e-3 and min(arpe) > 0.5
             assert m["egomotion"]["arre_rad"] == pytest.approx(np.mean(arre), abs=1e-9)
             assert m["egomotion"]["arpe_deg"] == pytest.approx(np.mean(arpe), abs=1e-7)
+
+
+def _rotation_result(path, t0, t1) -> None:
+    k = len(t0)
+    write_result(path, SolveResult(np.asarray(t0), np.asarray(t1), np.zeros((k, 2, 2, 2), np.float32), np.ones(k),
+                                   np.full(k, 0.5), np.zeros(k), np.zeros(k, np.int64), np.full(k, 100, np.int64),
+                                   ("ok",) * k, (2, 2), extras={"angular_velocity_rad_per_s": np.zeros((k, 3))},
+                                   attrs={"method": "rotation"}))
+
+
+def test_poses_on_another_clock_are_quoted_as_numbers(tmp_path):
+    """The poses' span is written as numbers ("its poses span np.float64(20.0) to np.float64(21.0) s" before)."""
+    pred, gt = tmp_path / "pred.h5", tmp_path / "groundtruth.txt"
+    _rotation_result(pred, [10.0, 10.1], [10.1, 10.2])
+    _write_tum(gt, np.array([20.0, 21.0]), np.tile(np.eye(4), (2, 1, 1)))
+    with pytest.raises(EvaluationError) as info:
+        evaluate_poses(pred, gt)
+    assert str(info.value) == (f"{gt}: its poses span 20.0 to 21.0 s, and none of the 2 ok windows of {pred} (10.0 "
+                               "to 10.2 s) lies inside: the two are on different clocks")
