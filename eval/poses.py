@@ -67,9 +67,14 @@ def evaluate_poses(pred_path: str | os.PathLike, poses_path: str | os.PathLike,
     spans = [(float(pred.t0_s[k]), float(pred.t1_s[k])) for k in ks]
     inside = [k for k, (t0, t1) in zip(ks, spans, strict=True) if pts[0] <= t0 and t1 <= pts[-1]]
     if ks and not inside:
+        # (windows the poses reach into but do not cover: the same clock, too short a trajectory)
+        overlap = sum(1 for t0, t1 in spans if t0 < pts[-1] and pts[0] < t1)
+        why = ("the two are on different clocks" if not overlap else
+               f"{overlap} of them reach into the poses' span, but a window is scored only where the poses cover "
+               "it from its start to its end")
         raise EvaluationError(f"{poses_path}: its poses span {float(pts[0])!r} to {float(pts[-1])!r} s, and none "
                               f"of the {len(ks)} ok windows of {pred_path} ({spans[0][0]!r} to {spans[-1][1]!r} s) "
-                              "lies inside: the two are on different clocks")  # (float: numpy's repr)
+                              f"lies inside: {why}")  # (float: numpy's repr)
     scores = egomotion_scores(spans, ks, w, pred.extras.get("linear_velocity"), pts, poses, finite)
     scores.pop("trajectory", None)
     out_dict = {"pred": str(pred_path), "poses": str(poses_path), "n_windows": len(pred), "n_windows_ok": len(ks),

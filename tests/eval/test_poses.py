@@ -120,3 +120,18 @@ def test_poses_on_another_clock_are_quoted_as_numbers(tmp_path):
         evaluate_poses(pred, gt)
     assert str(info.value) == (f"{gt}: its poses span 20.0 to 21.0 s, and none of the 2 ok windows of {pred} (10.0 "
                                "to 10.2 s) lies inside: the two are on different clocks")
+
+
+def test_poses_inside_the_windows_are_not_another_clock(tmp_path):
+    """Poses on the windows' clock that cover none of them wholly (a trajectory shorter than a window) are said
+    to be so, not "on different clocks" (which poses that miss every window are)."""
+    pred, gt = tmp_path / "pred.h5", tmp_path / "groundtruth.txt"
+    _rotation_result(pred, [10.0, 10.1, 10.2], [10.1, 10.2, 10.3])
+    for times, n in (([10.12, 10.15], 1), ([10.05, 10.15], 2)):
+        _write_tum(gt, np.array(times), np.tile(np.eye(4), (2, 1, 1)))
+        with pytest.raises(EvaluationError) as info:
+            evaluate_poses(pred, gt)
+        assert str(info.value) == (f"{gt}: its poses span {times[0]!r} to {times[1]!r} s, and none of the 3 ok "
+                                   f"windows of {pred} (10.0 to 10.3 s) lies inside: {n} of them reach into the "
+                                   "poses' span, but a window is scored only where the poses cover it from its "
+                                   "start to its end")
