@@ -5,9 +5,6 @@ from __future__ import annotations
 
 import os
 import re
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,6 +12,7 @@ import pytest
 from cmax.gyro import read_imu_txt
 from eval.calibration import read_calib_txt
 from eval.poses import read_tum_poses
+from tests._proc import run_python
 
 BOM = "\ufeff"
 
@@ -52,11 +50,7 @@ def test_a_named_pipe_is_named_not_read(tmp_path):
     for name, read in (("read_imu_txt", "from cmax.gyro import read_imu_txt as read"),
                        ("read_tum_poses", "from eval.poses import read_tum_poses as read")):
         code = f"{read}\ntry:\n    read({str(pipe)!r})\nexcept ValueError as exc:\n    print(exc)"
-        try:
-            done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=30,
-                                  cwd=Path(__file__).resolve().parents[2])
-        except subprocess.TimeoutExpired:
-            pytest.fail(f"{name} waited on the named pipe")
+        done = run_python(code, name)
         assert done.returncode == 0 and done.stdout == f"{pipe}: not a regular file\n", done.stderr
     with pytest.raises(ValueError, match=f"^{re.escape(str(tmp_path))}: not a regular file$"):
         read_tum_poses(tmp_path)

@@ -5,9 +5,6 @@ from __future__ import annotations
 
 import gzip
 import os
-import subprocess
-import sys
-from pathlib import Path
 
 import h5py
 import numpy as np
@@ -15,6 +12,7 @@ import pytest
 
 from cmax.result_file import read_result
 from scripts.cli import main
+from tests._proc import run_python
 from tests.scripts.test_cli import H, W, _moving_events, _npz
 
 
@@ -151,9 +149,5 @@ def test_a_named_pipe_hdf5_is_named_not_read(tmp_path):
         os.mkfifo(pipe)
         code = ("import sys; from scripts.cli import main; "
                 f"sys.exit(main(['solve', {str(pipe)!r}, '--out', {str(tmp_path / 'r.h5')!r}, '--no-progress']))")
-        try:
-            done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=30,
-                                  cwd=Path(__file__).resolve().parents[2])
-        except subprocess.TimeoutExpired:
-            pytest.fail(f"cmax solve {name} waited on the named pipe")
+        done = run_python(code, f"cmax solve {name}")
         assert done.returncode == 2 and done.stderr == f"cmax: error: {pipe}: not a regular file\n", done.stderr
