@@ -7,7 +7,13 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["read_timed_rows"]
+__all__ = ["line_tokens", "read_timed_rows"]
+
+
+def line_tokens(line: str) -> list[str]:
+    """The values of one line of the text layouts read here (events, IMU samples, poses, calib.txt): separated by
+    whitespace or commas, ``#`` starting a comment."""
+    return line.split("#", 1)[0].replace(",", " ").split()
 
 
 def read_timed_rows(path: str | os.PathLike, layout: str, what: str, error: type[Exception],
@@ -29,7 +35,7 @@ def read_timed_rows(path: str | os.PathLike, layout: str, what: str, error: type
         raise error(f"{path}: cannot read ({exc})") from exc
     rows, lines = [], []
     for number, line in enumerate(text.splitlines(), start=1):
-        tokens = line.split("#", 1)[0].replace(",", " ").split()
+        tokens = line_tokens(line)
         if not tokens:
             continue
         if len(tokens) != n:

@@ -23,6 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ._text import line_tokens
+
 __all__ = [
     "Events",
     "EventValuesError",
@@ -612,7 +614,7 @@ def _txt_layout(path: Path) -> tuple[int, tuple[int, int] | None, bool, str | No
                     raise EventsError(f"{path}: no event 't x y p' in its first {_TXT_SCAN_LINES} lines (comments, "
                                       "blank lines and the sensor size line only); put the events after at most "
                                       f"{_TXT_SCAN_LINES - 1} such lines")
-                tokens = line.split("#", 1)[0].replace(",", " ").split()
+                tokens = line_tokens(line)
                 if not tokens:
                     continue
                 if len(tokens) == 2 and size is None and all(t.isdigit() for t in tokens):

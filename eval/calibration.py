@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cmax._text import line_tokens
 from cmax.atomic import atomic_path
 from cmax.events import Events, _number, _whole_size
 
@@ -1072,7 +1073,7 @@ def read_calib_txt(path, sensor_size) -> CameraCalibration:
         text = path.read_text(encoding="utf-8-sig")
     except (OSError, UnicodeDecodeError) as exc:
         raise CalibrationError(f"{path}: cannot read ({exc})") from exc
-    tokens = [t for line in text.splitlines() for t in line.split("#", 1)[0].replace(",", " ").split()]
+    tokens = [t for line in text.splitlines() for t in line_tokens(line)]
     try:
         values = [float(t) for t in tokens]
     except ValueError:

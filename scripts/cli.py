@@ -877,13 +877,7 @@ def _open_input(args):
             events = load_event_file(path, size, time_unit=args.time_unit)
             note = (f"sensor size {size[0]}x{size[1]} (H x W) inferred from the largest coordinates; "
                     "give --sensor-size to set it")
-        if args.window_events is not None:
-            windows = windows_by_count(events, args.window_events)
-            attrs = {"windowing": "events", "window_events": int(args.window_events)}
-        else:
-            window_ms = 30.0 if args.window_ms is None else float(args.window_ms)
-            windows = windows_by_time(events, window_ms * 1e-3)
-            attrs = {"windowing": "time", "window_ms": window_ms}
+        windows, attrs = _event_file_windows(args, partial(windows_by_count, events), partial(windows_by_time, events))
         # (only a unit other than the one the file's times are read in anyway: a resume of a run that gave none
         # matches one that gives that unit, and the other way round)
         if args.time_unit is not None and args.time_unit != default_time_unit(event_file_time_dtype(path)):
@@ -923,14 +917,17 @@ def _open_dsec(args, path: Path):
     if size is None:
         note = (f"sensor size {DSEC_SENSOR_SIZE[0]}x{DSEC_SENSOR_SIZE[1]} (H x W), DSEC's (the file holds none); "
                 "give --sensor-size for another")
-    if args.window_events is not None:
-        windows = source.windows_by_count(args.window_events)
-        attrs = {"windowing": "events", "window_events": int(args.window_events)}
-    else:
-        window_ms = 30.0 if args.window_ms is None else float(args.window_ms)
-        windows = source.windows_by_time(window_ms * 1e-3)
-        attrs = {"windowing": "time", "window_ms": window_ms}
+    windows, attrs = _event_file_windows(args, source.windows_by_count, source.windows_by_time)
     return source, windows, {"input_format": "dsec", **attrs}, note
+
+
+def _event_file_windows(args, by_count, by_time):
+    """(windows, attrs) of an event file: ``by_count(N)`` for ``--window-events N``, else ``by_time(seconds)`` for
+    ``--window-ms`` (default 30)."""
+    if args.window_events is not None:
+        return by_count(args.window_events), {"windowing": "events", "window_events": int(args.window_events)}
+    window_ms = 30.0 if args.window_ms is None else float(args.window_ms)
+    return by_time(window_ms * 1e-3), {"windowing": "time", "window_ms": window_ms}
 
 
 def _frame_windows(data: MvsecData, path, camera: str, dt: int, step: int = 1) -> list:
