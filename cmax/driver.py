@@ -82,6 +82,7 @@ __all__ = [
     "solve_range",
     "solve_span",
     "solve_window",
+    "windows_at",
     "windows_by_count",
     "windows_by_time",
 ]
@@ -146,12 +147,18 @@ POST_PROCESSING_KEY = "post_processing"
 
 def windows_by_time(events: Events, window_s: float) -> list[Window]:
     """Consecutive windows ``[t_first + k w, t_first + (k+1) w)`` covering all events (w = window_s)."""
-    spans = events.windows_by_time(window_s)
+    return windows_at(events, events.windows_by_time(window_s))
+
+
+def windows_at(events: Events, spans) -> list[Window]:
+    """The windows of the given ``(t0_s, t1_s)`` spans (each ``t0 < t1``; they may overlap or leave gaps), each
+    holding the events ``t0 <= t < t1`` (a timestamp file's windows: :func:`cmax.dsec.read_window_spans`)."""
+    spans = [(float(a), float(b)) for a, b in spans]
     if not spans:
         return []
-    bounds = np.searchsorted(events.t, np.array([s for s, _ in spans] + [spans[-1][1]]), side="left")
-    return [Window(float(t0), float(t1), int(bounds[k]), int(bounds[k + 1]))
-            for k, (t0, t1) in enumerate(spans)]
+    bounds = np.searchsorted(events.t, np.array([a for a, _ in spans] + [b for _, b in spans]), side="left")
+    k = len(spans)
+    return [Window(a, b, int(bounds[i]), int(bounds[k + i])) for i, (a, b) in enumerate(spans)]
 
 
 def windows_by_count(events: Events, count: int) -> list[Window]:

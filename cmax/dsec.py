@@ -8,6 +8,13 @@ The layout (dsec.ifi.uzh.ch, "Data Format"): one HDF5 file per sequence and came
 * ``t_offset``: microseconds to add to ``t`` to put the events on the images' clock (0 where absent);
 * ``ms_to_idx``: the first event index at each millisecond (not needed here, so not read).
 
+Beside it (the same page): ``rectify_map.h5``, whose ``rectify_map`` (H, W, 2) float gives each raw pixel's
+rectified position (``rectify_map[y, x] = (x_rect, y_rect)``), read by :func:`read_rectify_map`; and, for the
+optical-flow benchmark, the windows the flow is given (or asked) for: ``forward_timestamps.txt`` (training
+sequences, ``from_timestamp_us, to_timestamp_us`` per line) or the test sequences' ``<sequence>.csv``
+(``from_timestamp_us, to_timestamp_us, file_index``), microseconds on the images' clock, read by
+:func:`read_window_spans`.
+
 DSEC compresses the arrays with Blosc/ZSTD, an HDF5 filter h5py does not have by itself: the
 ``hdf5plugin`` package registers it on import, which :class:`DsecEvents` does where it is installed (a file
 the filter is missing for is refused with that advice). Instances pickle as (path, sensor_size) and reopen
@@ -17,15 +24,18 @@ the file in the receiving process, as :class:`cmax.mvsec.MvsecData` does, so ``-
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import h5py
 import numpy as np
 
+from ._text import line_tokens
 from .events import Events, EventsError, _number, _sensor_size, from_arrays, time_windows
 from .mvsec import LazyHdf5
 
-__all__ = ["DSEC_SENSOR_SIZE", "DsecEvents", "DsecFormatError", "is_dsec_events"]
+__all__ = ["DSEC_SENSOR_SIZE", "DsecEvents", "DsecFormatError", "WindowSpans", "is_dsec_events", "read_rectify_map",
+           "read_window_spans"]
 
 #: (H, W) of DSEC's event cameras (Prophesee Gen3.1, VGA).
 DSEC_SENSOR_SIZE = (480, 640)
@@ -195,12 +205,21 @@ class DsecEvents(LazyHdf5):
         n = self.num_events
         if n == 0:
             return []
-        spans = time_windows(self.time_s(0), self.time_s(n - 1), window_s)
-        bounds = np.array([s for s, _ in spans] + [spans[-1][1]])
+        return self.windows_at(time_windows(self.time_s(0), self.time_s(n - 1), window_s))
+
+    def windows_at(self, spans) -> list[tuple[float, float, int, int]]:
+        """The windows of the given ``(t0_s, t1_s)`` spans (seconds on the images' clock, each ``t0 < t1``; they
+        may overlap or leave gaps) with the index ranges of their events ``t0 <= t < t1``, as ``(t0_s, t1_s, e0,
+        e1)``: one pass over the file's times, which also checks their order."""
+        spans = [(float(a), float(b)) for a, b in spans]
+        if not spans:
+            return []
+        bounds = np.array([a for a, _ in spans] + [b for _, b in spans])
         index = np.zeros(bounds.shape[0], np.int64)
         for _, t in self._times():  # (searchsorted over the whole file, a chunk at a time)
             index += np.searchsorted(t, bounds, side="left")
-        return [(float(a), float(b), int(index[k]), int(index[k + 1])) for k, (a, b) in enumerate(spans)]
+        k = len(spans)
+        return [(a, b, int(index[i]), int(index[k + i])) for i, (a, b) in enumerate(spans)]
 
     def windows_by_count(self, count: int) -> list[tuple[float, float, int, int]]:
         """Consecutive windows of ``count`` events (the last may be shorter), as ``(t0_s, t1_s, e0, e1)`` with
@@ -216,3 +235,89 @@ class DsecEvents(LazyHdf5):
                 end = self.time_s(e1 - 1) if e1 > i0 + t.shape[0] else t[e1 - 1 - i0]
                 out.append((float(t[e0 - i0]), float(end), e0, e1))
         return out
+
+
+@dataclass(frozen=True)
+class WindowSpans:
+    """Windows read from a timestamp file (:func:`read_window_spans`): ``from_us``, ``to_us`` (K,) int64
+    microseconds, ``file_index`` (K,) int64 or None (the test sequences' file names), ``lines`` (K,) the line
+    each came from, ``path`` the file."""
+
+    from_us: np.ndarray
+    to_us: np.ndarray
+    file_index: np.ndarray | None
+    lines: tuple[int, ...]
+    path: Path
+
+    def __len__(self) -> int:
+        return int(self.from_us.shape[0])
+
+    def seconds(self) -> list[tuple[float, float]]:
+        """The spans as ``(t0_s, t1_s)`` float seconds (the result file's ``t0_s`` / ``t1_s``)."""
+        return [(int(a) * 1e-6, int(b) * 1e-6) for a, b in zip(self.from_us, self.to_us, strict=True)]
+
+
+def read_window_spans(path: str | os.PathLike) -> WindowSpans:
+    """The windows of a DSEC timestamp file (module docstring): lines ``from_us, to_us`` or ``from_us, to_us,
+    file_index`` (whole numbers; commas or whitespace; ``#`` starts a comment, as the files' header line). A
+    :class:`DsecFormatError` naming the file and line where a line holds another count of values or values that
+    are not whole numbers, a window does not end after it starts, the lines mix the two layouts, or there is no
+    window."""
+    path = Path(path)
+    if path.exists() and not path.is_file():  # (a named pipe: reading it waits for a writer, for ever)
+        raise DsecFormatError(f"{path}: not a regular file")
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise DsecFormatError(f"{path}: cannot read ({exc})") from exc
+    rows, lines = [], []
+    for number, line in enumerate(text.splitlines(), start=1):
+        tokens = line_tokens(line)
+        if not tokens:
+            continue
+        if len(tokens) not in (2, 3) or (rows and len(tokens) != len(rows[0])):
+            want = f"{len(rows[0])} values, as the lines before" if rows else "2 or 3 values"
+            raise DsecFormatError(f"{path}: line {number}: expected 'from_timestamp_us, to_timestamp_us[, "
+                                  f"file_index]' ({want}), got {len(tokens)}: {line.strip()[:80]!r}")
+        try:
+            values = [int(v) for v in tokens]
+        except ValueError:
+            raise DsecFormatError(f"{path}: line {number}: not whole numbers (microseconds): "
+                                  f"{line.strip()[:80]!r}") from None
+        if values[1] <= values[0]:
+            raise DsecFormatError(f"{path}: line {number}: the window ends at {values[1]} us, not after its start "
+                                  f"{values[0]} us")
+        rows.append(values)
+        lines.append(number)
+    if not rows:
+        raise DsecFormatError(f"{path}: no window (lines 'from_timestamp_us, to_timestamp_us[, file_index]')")
+    a = np.array(rows, dtype=np.int64)
+    return WindowSpans(a[:, 0].copy(), a[:, 1].copy(), a[:, 2].copy() if a.shape[1] == 3 else None, tuple(lines),
+                       path)
+
+
+def read_rectify_map(path: str | os.PathLike, sensor_size: tuple[int, int] | None = None
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """``(map_x, map_y)``, each (H, W) float64, from DSEC's ``rectify_map.h5`` (its dataset ``rectify_map``, (H, W,
+    2): each raw pixel's rectified (x, y)), checked against ``sensor_size`` (H, W) where given. A
+    :class:`DsecFormatError` naming the file and key where it is missing, of another shape, or not finite."""
+    path = Path(path)
+    try:
+        with h5py.File(path, "r") as f:
+            ds = f.get("rectify_map")
+            if not isinstance(ds, h5py.Dataset):
+                raise DsecFormatError(f"{path}: no dataset rectify_map (DSEC's rectify_map.h5; has {sorted(f.keys())})")
+            if ds.ndim != 3 or ds.shape[2] != 2 or ds.dtype.kind not in "iuf":
+                raise DsecFormatError(f"{path}: rectify_map: must be (H, W, 2) numbers, got {ds.shape} {ds.dtype}")
+            a = np.asarray(ds[()], dtype=np.float64)
+    except OSError as exc:
+        raise DsecFormatError(f"{path}: cannot read as HDF5 ({exc})") from exc
+    if sensor_size is not None and tuple(a.shape[:2]) != tuple(int(v) for v in sensor_size):
+        raise DsecFormatError(f"{path}: rectify_map is {a.shape[0]} x {a.shape[1]} (H x W), the events' sensor "
+                              f"{sensor_size[0]} x {sensor_size[1]}")
+    bad = ~np.isfinite(a).all(axis=2)
+    if bad.any():
+        y, x = np.argwhere(bad)[0]
+        raise DsecFormatError(f"{path}: rectify_map holds NaN/inf at {int(bad.sum())} pixel(s) (the first at x = {x}, "
+                              f"y = {y})")
+    return a[..., 0].copy(), a[..., 1].copy()

@@ -41,7 +41,7 @@ from .camera import PinholeCamera
 from .events import Events, _number, _whole_size
 from .loss_kernels import sample
 
-__all__ = ["RawGrid", "RectifiedEventSource", "RectifiedSolver", "sample_bilinear"]
+__all__ = ["OnRectifiedGrid", "RawGrid", "RectifiedEventSource", "RectifiedSolver", "sample_bilinear"]
 
 
 def sample_bilinear(image: np.ndarray, qx: np.ndarray, qy: np.ndarray) -> np.ndarray:
@@ -77,6 +77,25 @@ class RectifiedEventSource:
 
     def events_between_times(self, t0_s: float, t1_s: float) -> Events:
         return self.rectify(self.source.events_between_times(t0_s, t1_s))
+
+
+@dataclass(frozen=True, eq=False)
+class OnRectifiedGrid:
+    """``solver`` (``solve(events, t0_s, t1_s, sensor_size, ...)``) run on the window's events rectified by
+    ``rectify`` (raw events -> rectified events on an image of the raw sensor's size), its outputs left on the
+    rectified grid: where DSEC's optical-flow GT is (``cmax solve --rectify-map``). :class:`RectifiedSolver`
+    instead returns them on the raw grid, where MVSEC's are."""
+
+    solver: object
+    rectify: Callable[[Events], Events]
+
+    @property
+    def takes_reference_time(self) -> bool:
+        """As the wrapped solver (``cmax.driver`` passes ``reference_t0_s`` then)."""
+        return bool(getattr(self.solver, "takes_reference_time", False))
+
+    def __call__(self, events: Events, t0_s: float, t1_s: float, sensor_size=None, **kwargs):
+        return self.solver(self.rectify(events), t0_s, t1_s, sensor_size, **kwargs)
 
 
 @dataclass(frozen=True, eq=False)

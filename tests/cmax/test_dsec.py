@@ -135,3 +135,84 @@ def test_windows_by_count_takes_an_integer_as_events_do(tmp_path):
         with pytest.raises(TypeError, match="count must be an integer"):
             src.windows_by_count(bad)
     assert src.windows_by_count(np.int64(7)) == [(w.t0_s, w.t1_s, w.e0, w.e1) for w in windows_by_count(ref, 7)]
+
+
+# -- windows listed in a timestamp file, and the rectification map -------------------------------------------------
+
+@pytest.mark.parametrize("chunk", [dsec._CHUNK, 7])
+def test_windows_at_hold_the_events_of_their_spans(tmp_path, monkeypatch, chunk):
+    """Listed windows (overlapping, with gaps, one before the first event and one empty) hold exactly the events
+    t0 <= t < t1, counted naively, on the file as in memory."""
+    from cmax.driver import windows_at
+
+    monkeypatch.setattr(dsec, "_CHUNK", chunk)
+    arrays = _arrays()
+    src = DsecEvents(_write(tmp_path / "events.h5", *arrays))
+    ref = _reference(*arrays)
+    t = ref.t
+    spans = [(t[0] - 1.0, t[0] + 0.01), (t[10], t[200]), (t[100], t[300]), (t[-1] + 1.0, t[-1] + 2.0),
+             (t[50] + 1e-7, t[50] + 2e-7), (t[0], t[-1] + 1e-6)]
+    got = src.windows_at(spans)
+    assert got == [(w.t0_s, w.t1_s, w.e0, w.e1) for w in windows_at(ref, spans)]
+    for (a, b), (t0, t1, e0, e1) in zip(spans, got, strict=True):
+        inside = np.flatnonzero((t >= a) & (t < b))
+        assert (t0, t1) == (a, b) and e1 - e0 == inside.size
+        if inside.size:
+            assert (e0, e1 - 1) == (inside[0], inside[-1])
+    assert got[-1][2:] == (0, len(ref)) and got[3][3] == got[3][2]
+
+
+def test_read_window_spans_both_layouts(tmp_path):
+    train = tmp_path / "forward_timestamps.txt"
+    train.write_text("# from_timestamp_us, to_timestamp_us\n49599300523, 49599400524\n\n49599400524, 49599500525\n")
+    s = dsec.read_window_spans(train)
+    assert len(s) == 2 and s.file_index is None and s.lines == (2, 4)
+    np.testing.assert_array_equal(s.from_us, [49599300523, 49599400524])
+    np.testing.assert_array_equal(s.to_us, [49599400524, 49599500525])
+    assert s.seconds()[0] == (49599300523 * 1e-6, 49599400524 * 1e-6)
+    test = tmp_path / "thun_01_a.csv"
+    test.write_text("# from_timestamp_us, to_timestamp_us, file_index\n10, 20, 820\n15,30,830\n")
+    s = dsec.read_window_spans(test)
+    np.testing.assert_array_equal(s.file_index, [820, 830])
+
+
+@pytest.mark.parametrize("text, message", [
+    ("1, 2\n3\n", "line 2: expected 'from_timestamp_us, to_timestamp_us[, file_index]' (2 values, as the lines"),
+    ("1, 2, 3\n4, 5\n", "line 2: expected"),
+    ("1, 2, 3, 4\n", "line 1: expected"),
+    ("1.5, 2\n", "line 1: not whole numbers"),
+    ("5, 5\n", "line 1: the window ends at 5 us, not after its start 5 us"),
+    ("# header only\n", "no window"),
+])
+def test_read_window_spans_refuses(tmp_path, text, message):
+    path = tmp_path / "w.txt"
+    path.write_text(text)
+    with pytest.raises(DsecFormatError, match="w.txt") as err:
+        dsec.read_window_spans(path)
+    assert message in str(err.value)
+
+
+def test_read_rectify_map(tmp_path):
+    rng = np.random.default_rng(1)
+    m = rng.uniform(-5, 600, (4, 6, 2)).astype(np.float32)
+    path = tmp_path / "rectify_map.h5"
+    with h5py.File(path, "w") as f:
+        f["rectify_map"] = m
+    mx, my = dsec.read_rectify_map(path, (4, 6))
+    np.testing.assert_array_equal(mx, m[..., 0])
+    np.testing.assert_array_equal(my, m[..., 1])
+    with pytest.raises(DsecFormatError, match="rectify_map is 4 x 6 .* sensor 480 x 640"):
+        dsec.read_rectify_map(path, (480, 640))
+    m[2, 3, 1] = np.nan
+    with h5py.File(path, "w") as f:
+        f["rectify_map"] = m
+    with pytest.raises(DsecFormatError, match="NaN/inf at 1 pixel.*x = 3, y = 2"):
+        dsec.read_rectify_map(path)
+    with h5py.File(path, "w") as f:
+        f["map"] = m
+    with pytest.raises(DsecFormatError, match="no dataset rectify_map"):
+        dsec.read_rectify_map(path)
+    with h5py.File(path, "w") as f:
+        f["rectify_map"] = m[..., 0]
+    with pytest.raises(DsecFormatError, match=r"must be \(H, W, 2\)"):
+        dsec.read_rectify_map(path)

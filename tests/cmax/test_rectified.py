@@ -309,3 +309,31 @@ def test_covering_canvas_refuses_a_lens_wider_than_it_can_hold():
     mx, my = xx.copy(), yy.copy()
     mx[0, 0] = np.nan
     assert covering_canvas((mx, my)) == ((1, 1), (H + 2, W + 2))
+
+
+def test_on_rectified_grid_hands_the_solver_rectified_events():
+    """``OnRectifiedGrid``: the solver sees the rectified events (a map shifting and scaling the pixels), on the
+    same sensor size, and its result comes back as it is (no move to the raw grid)."""
+    from functools import partial
+
+    from cmax.events import from_arrays
+    from cmax.rectified import OnRectifiedGrid
+    from eval.calibration import rectify_events
+
+    h, w = 8, 10
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    map_x, map_y = 0.5 * xx + 1.25, yy - 0.5  # (row 0 lands half a pixel above the image: kept)
+    seen = {}
+
+    def solver(events, t0_s, t1_s, sensor_size, **kwargs):
+        seen.update(x=events.x.copy(), y=events.y.copy(), size=sensor_size, kwargs=kwargs)
+        return "the result"
+
+    ev = from_arrays(np.array([0, 3, 9]), np.array([0, 2, 7]), np.array([0.0, 0.1, 0.2]), np.array([1, -1, 1]),
+                     (h, w), time_unit="s")
+    wrapped = OnRectifiedGrid(solver, partial(rectify_events, map_x=map_x, map_y=map_y))
+    assert wrapped(ev, 0.0, 0.3, (h, w), reference_t0_s=0.0) == "the result"
+    np.testing.assert_array_equal(seen["x"], [1.25, 2.75, 5.75])
+    np.testing.assert_array_equal(seen["y"], [-0.5, 1.5, 6.5])
+    assert seen["size"] == (h, w) and seen["kwargs"] == {"reference_t0_s": 0.0}
+    assert not wrapped.takes_reference_time

@@ -1,0 +1,182 @@
+"""``eval.dsec_flow``: DSEC's optical-flow PNGs, a result scored on them against a naive per-pixel reference, and
+the submission folder."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from cmax.result_file import ResultWriter, WindowRecord
+from eval.dsec_flow import (
+    DsecFlowError,
+    decode_flow_png,
+    encode_flow_png,
+    evaluate_dsec_flow,
+    find_flow_gt,
+    flow_errors,
+    read_flow_png,
+    write_flow_png,
+    write_submission,
+)
+from eval.png16 import read_png
+
+H, W = 6, 9
+T0_US = 50_000_000_000  # (DSEC's clock: tens of thousands of seconds of microseconds)
+
+
+def test_encoding_is_dsecs_and_round_trips_to_a_128th_of_a_pixel(tmp_path):
+    rng = np.random.default_rng(0)
+    flow = rng.uniform(-40, 40, (2, H, W))
+    valid = rng.random((H, W)) > 0.3
+    a = encode_flow_png(flow, valid)
+    assert a.dtype == np.uint16 and a.shape == (H, W, 3)
+    # channel by channel as the dataset's page gives it: x = (R - 2**15) / 128, y = (G - 2**15) / 128, B valid
+    np.testing.assert_array_equal(a[..., 0], np.rint(flow[0] * 128) + 32768)
+    np.testing.assert_array_equal(a[..., 1], np.rint(flow[1] * 128) + 32768)
+    np.testing.assert_array_equal(a[..., 2], valid)
+    path = write_flow_png(tmp_path / "000000.png", flow, valid)
+    np.testing.assert_array_equal(read_png(path), a)
+    got, got_valid = read_flow_png(path)
+    assert got.shape == (2, H, W) and got.dtype == np.float32
+    np.testing.assert_allclose(got, flow, rtol=0, atol=0.5 / 128 + 1e-6)
+    np.testing.assert_array_equal(got_valid, valid)
+
+
+def test_encoding_clips_and_marks_non_finite_pixels_invalid():
+    flow = np.zeros((2, 2, 2))
+    flow[0, 0, 0], flow[1, 1, 1], flow[0, 1, 0] = 300.0, -300.0, np.nan
+    with pytest.warns(UserWarning, match="2 flow value"):
+        a = encode_flow_png(flow)
+    assert a[0, 0, 0] == 65535 and a[1, 1, 1] == 0
+    assert a[1, 0, 2] == 0 and a[1, 0, 0] == 32768 and a[0, 0, 2] == 1
+    with pytest.raises(DsecFlowError, match=r"\(2, H, W\)"):
+        encode_flow_png(np.zeros((3, 2, 2)))
+    with pytest.raises(DsecFlowError, match="16-bit RGB"):
+        decode_flow_png(np.zeros((2, 2, 3), np.uint8))
+
+
+def _naive(pred, gt, valid):
+    ee, ae, over = [], [], {1: 0, 2: 0, 3: 0}
+    for y in range(gt.shape[1]):
+        for x in range(gt.shape[2]):
+            if not valid[y, x]:
+                continue
+            u, v, ug, vg = pred[0, y, x], pred[1, y, x], gt[0, y, x], gt[1, y, x]
+            e = math.sqrt((u - ug) ** 2 + (v - vg) ** 2)
+            ee.append(e)
+            c = (u * ug + v * vg + 1) / math.sqrt((u * u + v * v + 1) * (ug * ug + vg * vg + 1))
+            ae.append(math.degrees(math.acos(max(-1.0, min(1.0, c)))))
+            for t in over:
+                over[t] += e > t
+    return ee, ae, over
+
+
+def test_flow_errors_against_a_naive_loop():
+    rng = np.random.default_rng(1)
+    gt = rng.uniform(-5, 5, (2, H, W))
+    pred = gt + rng.normal(0, 2, (2, H, W))
+    valid = rng.random((H, W)) > 0.2
+    s = flow_errors(pred, gt, valid)
+    ee, ae, over = _naive(pred, gt, valid)
+    assert s["n"] == len(ee) == int(valid.sum())
+    assert s["epe_sum"] == pytest.approx(sum(ee), rel=1e-12)
+    assert s["ae_sum_deg"] == pytest.approx(sum(ae), rel=1e-10)
+    assert (s["over_1"], s["over_2"], s["over_3"]) == (over[1], over[2], over[3])
+    assert 0 < over[3] < over[1] < s["n"]  # (the thresholds are exercised)
+
+
+def _gt_folder(tmp_path, flows, valids, spans):
+    root = tmp_path / "flow"
+    (root / "forward").mkdir(parents=True)
+    for i, (f, v) in enumerate(zip(flows, valids, strict=True)):
+        write_flow_png(root / "forward" / f"{2 * i:06d}.png", f, v)
+    lines = ["# from_timestamp_us, to_timestamp_us"] + [f"{a}, {b}" for a, b in spans]
+    (root / "forward_timestamps.txt").write_text("\n".join(lines) + "\n")
+    return root
+
+
+def _result(path, spans_us, flows_px_per_s, statuses=None, grid="rectified"):
+    attrs = {"method": "patch_flow", "flow_grid": grid} if grid else {"method": "patch_flow"}
+    with ResultWriter(path, len(spans_us), (H, W), attrs, {}) as w:
+        for k, ((a, b), f) in enumerate(zip(spans_us, flows_px_per_s, strict=True)):
+            status = "ok" if statuses is None else statuses[k]
+            w.write(k, WindowRecord(a * 1e-6, b * 1e-6, np.asarray(f, np.float32), 1.0, 0.5, 0.01, 3, 100, status))
+    return path
+
+
+def _case(tmp_path, seed=2):
+    rng = np.random.default_rng(seed)
+    spans = [(T0_US + 100_000 * i, T0_US + 100_000 * (i + 1) + 7_003 * i) for i in range(4)]  # (overlapping)
+    gts = [rng.uniform(-8, 8, (2, H, W)) for _ in spans]
+    valids = [rng.random((H, W)) > 0.25 for _ in spans]
+    preds = [g + rng.normal(0, 1.5, (2, H, W)) for g in gts]  # displacements
+    rates = [p / ((b - a) * 1e-6) for p, (a, b) in zip(preds, spans, strict=True)]
+    return spans, gts, valids, preds, rates
+
+
+def test_evaluate_against_the_naive_figures(tmp_path):
+    spans, gts, valids, preds, rates = _case(tmp_path)
+    gt = _gt_folder(tmp_path, gts, valids, spans)
+    # the result: its windows in another order, one GT window missing, one window the GT does not have
+    order = [2, 0, 1]
+    pred = _result(tmp_path / "r.h5", [spans[i] for i in order] + [(1, 2)],
+                   [rates[i] for i in order] + [np.zeros((2, H, W))])
+    m = evaluate_dsec_flow(pred, gt, tmp_path / "m.json")
+    assert m["n_gt_windows"] == 4 and m["n_scored"] == 3 and m["missing"] == ["000006.png"]
+    ee_all, ae_all, per = [], [], []
+    for i in range(3):
+        q, _ = read_flow_png(gt / "forward" / f"{2 * i:06d}.png")  # (the GT as the PNG holds it)
+        ee, ae, over = _naive(preds[i], q, valids[i])
+        ee_all += ee
+        ae_all += ae
+        per.append((np.mean(ee), np.mean(ae), 100 * over[1] / len(ee)))
+    assert m["pooled"]["epe_px"] == pytest.approx(np.mean(ee_all), rel=1e-5)
+    assert m["pooled"]["ae_deg"] == pytest.approx(np.mean(ae_all), rel=1e-5)
+    assert m["pooled"]["3pe_percent"] == pytest.approx(100 * np.mean(np.array(ee_all) > 3))
+    assert m["window_mean"]["epe_px"] == pytest.approx(np.mean([p[0] for p in per]), rel=1e-5)
+    assert m["window_mean"]["1pe_percent"] == pytest.approx(np.mean([p[2] for p in per]), rel=1e-9)
+    assert [r["k"] for r in m["per_window"]] == [1, 2, 0]
+    assert (tmp_path / "m.json").is_file()
+
+
+def test_evaluate_flagged_windows_and_refusals(tmp_path):
+    spans, gts, valids, preds, rates = _case(tmp_path, seed=3)
+    gt = _gt_folder(tmp_path, gts, valids, spans)
+    pred = _result(tmp_path / "r.h5", spans, rates, ["ok", "too_few_events", "ok", "ok"])
+    assert evaluate_dsec_flow(pred, gt)["n_scored"] == 4
+    assert evaluate_dsec_flow(pred, gt / "forward", ok_only=True)["n_scored"] == 3  # (the forward folder too)
+    other = _result(tmp_path / "o.h5", [(1, 2)], [rates[0]])
+    with pytest.raises(DsecFlowError, match="have none of the GT's spans.*solve with --windows"):
+        evaluate_dsec_flow(other, gt)
+    raw = _result(tmp_path / "raw.h5", spans, rates, grid=None)
+    with pytest.warns(UserWarning, match="not solved on the rectified grid"):
+        evaluate_dsec_flow(raw, gt)
+    (gt / "forward" / "000006.png").unlink()
+    with pytest.raises(DsecFlowError, match="3 PNG.*lists 4 window"):
+        find_flow_gt(gt)
+    with pytest.raises(DsecFlowError, match="no forward_timestamps.txt"):
+        find_flow_gt(tmp_path)
+
+
+def test_submission_pngs_named_by_file_index(tmp_path):
+    spans, gts, valids, preds, rates = _case(tmp_path, seed=4)
+    pred = _result(tmp_path / "r.h5", spans, rates, ["ok", "ok", "no_motion", "ok"])
+    csv = tmp_path / "seq.csv"
+    csv.write_text("# from_timestamp_us, to_timestamp_us, file_index\n"
+                   + "".join(f"{a}, {b}, {820 + 10 * i}\n" for i, (a, b) in enumerate(spans[:3])))
+    done = write_submission(pred, csv, tmp_path / "sub")
+    assert done["flagged"] == 1
+    assert sorted(p.name for p in (tmp_path / "sub").iterdir()) == ["000820.png", "000830.png", "000840.png"]
+    for i in range(3):
+        got, valid = read_flow_png(tmp_path / "sub" / f"{820 + 10 * i:06d}.png")
+        np.testing.assert_allclose(got, preds[i], rtol=0, atol=0.5 / 128 + 1e-4)
+        assert valid.all()
+    csv.write_text(f"{spans[0][0]}, {spans[0][1]}, 1\n5, 6, 2\n")
+    with pytest.raises(DsecFlowError, match="no window for 1 of the 2 lines .* line 2: 5 to 6 us"):
+        write_submission(pred, csv, tmp_path / "sub2")
+    assert not (tmp_path / "sub2").exists()  # (refused before anything is written)
+    csv.write_text(f"{spans[0][0]}, {spans[0][1]}\n")
+    with pytest.raises(DsecFlowError, match="no file_index column"):
+        write_submission(pred, csv, tmp_path / "sub2")
