@@ -9,6 +9,13 @@
 * ``dsec``: a DSEC ``events.h5`` (Gehrig et al. 2021: ``events/x, y`` uint16, ``t`` uint32 microseconds after
   ``t_offset``, ``p`` uint8, and ``ms_to_idx``), gzip-compressed (DSEC's own files use Blosc, which h5py
   needs ``hdf5plugin`` for; gzip it reads as it is), which :class:`cmax.dsec.DsecEvents` reads back.
+  With the calibration, its ``rectify_map.h5`` beside it (``rectify_map`` (H, W, 2) float32: each raw pixel's
+  rectified x, y; the calibration folder's map files, or computed from the calibration), which ``cmax solve
+  --rectify-map`` reads; with the GT (left camera), DSEC's optical-flow GT in a ``flow`` folder beside it:
+  ``flow/forward/NNNNNN.png`` (the GT file's ``flow_dist[i]``, the displacement from ``flow_dist_ts[i]`` to
+  ``[i + 1]``, in DSEC's 16-bit encoding, valid where nonzero) and ``flow/forward_timestamps.txt``
+  (:mod:`eval.dsec_flow`). DSEC's GT is on the rectified image and MVSEC's ``flow_dist`` on the raw grid, so the
+  flow is written only for a calibration whose rectification moves no pixel (the simulator's pinhole).
 
 The events are read and written a chunk at a time, each output file atomically (whole or not there). Times in
 ``events.h5`` are rounded to the microsecond, DSEC's resolution; ``events.txt`` keeps nanoseconds.
@@ -21,10 +28,10 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from cmax.atomic import atomic_path
+from cmax.atomic import atomic_path, write_text_atomic
 from cmax.mvsec import MvsecData
 
-__all__ = ["EXPORT_FORMATS", "ExportError", "export_dsec", "export_ecd"]
+__all__ = ["EXPORT_FORMATS", "ExportError", "export_dsec", "export_dsec_flow_gt", "export_ecd", "export_rectify_map"]
 
 EXPORT_FORMATS = ("ecd", "dsec")
 #: A calibration whose rectification moves no raw pixel by more than this is written as the undistorted pinhole of
@@ -156,15 +163,99 @@ def export_dsec(data_path, out_path, camera: str = "left") -> Path:
     return out
 
 
+def _camera_maps(calib, camera: str, sensor_size) -> tuple[np.ndarray, np.ndarray, float]:
+    """The camera's forward rectification maps (the folder's map files, else computed from the calibration) and the
+    most its rectification moves a raw pixel (px)."""
+    from eval.calibration import (
+        CalibrationError,
+        calibration_maps,
+        computed_rectification_maps,
+        find_camchain,
+        has_calibration_maps,
+        read_camera,
+    )
+
+    key = "cam1" if camera == "right" else "cam0"
+    try:
+        path = find_camchain(calib)
+        if has_calibration_maps(path):
+            maps = calibration_maps(path, need_right=camera == "right", sensor_size=tuple(sensor_size))
+            mx, my = (maps.right_x, maps.right_y) if camera == "right" else (maps.left_x, maps.left_y)
+        else:
+            mx, my = computed_rectification_maps(read_camera(path, key).with_monocular_rectification(), key)
+    except CalibrationError as exc:
+        raise ExportError(f"--calib {calib}: {exc}") from exc
+    if mx.shape != tuple(sensor_size):
+        raise ExportError(f"--calib {calib}: {key}'s maps are {mx.shape[0]} x {mx.shape[1]} (H x W), the events' "
+                          f"sensor {sensor_size[0]} x {sensor_size[1]}")
+    yy, xx = np.mgrid[0:mx.shape[0], 0:mx.shape[1]]
+    return mx, my, float(np.max(np.hypot(mx - xx, my - yy)))
+
+
+def export_rectify_map(map_x, map_y, out_path) -> Path:
+    """Forward rectification maps as DSEC's ``rectify_map.h5`` (``rectify_map`` (H, W, 2) float32), atomically."""
+    out = Path(out_path)
+    with atomic_path(out) as tmp, h5py.File(tmp, "w") as f:
+        f.create_dataset("rectify_map", data=np.stack([map_x, map_y], axis=-1).astype(np.float32), compression="gzip")
+    return out
+
+
+def export_dsec_flow_gt(gt_path, out_dir, sensor_size) -> list[Path]:
+    """The GT file's ``flow_dist`` as DSEC's optical-flow GT in ``out_dir`` (``forward/NNNNNN.png`` and
+    ``forward_timestamps.txt``: module docstring); each file atomic, the timestamps last."""
+    from eval.dsec_flow import write_flow_png
+    from eval.mvsec_gt import MvsecGT
+
+    out = Path(out_dir)
+    with MvsecGT(gt_path) as gt:
+        if not gt.has("flow_dist"):
+            raise ExportError(f"{gt_path}: no davis/left/flow_dist to write as DSEC's flow GT")
+        ts = gt.flow_dist_ts
+        if tuple(gt.sensor_size) != tuple(sensor_size):
+            raise ExportError(f"{gt_path}: its flow is {gt.sensor_size[0]} x {gt.sensor_size[1]} (H x W), the events' "
+                              f"sensor {sensor_size[0]} x {sensor_size[1]}")
+        if ts.shape[0] < 2:
+            raise ExportError(f"{gt_path}: {ts.shape[0]} flow frame(s): a flow needs the next frame's time")
+        (out / "forward").mkdir(parents=True, exist_ok=True)
+        written, lines = [], ["# from_timestamp_us, to_timestamp_us"]
+        for i in range(ts.shape[0] - 1):  # (the last flow ends at a time the file does not hold)
+            flow = gt.flow_dist(i)
+            written.append(write_flow_png(out / "forward" / f"{i:06d}.png", flow, np.any(flow != 0, axis=0)))
+            lines.append(f"{round(float(ts[i]) * 1e6)}, {round(float(ts[i + 1]) * 1e6)}")
+    written.append(write_text_atomic(out / "forward_timestamps.txt", "\n".join(lines) + "\n"))
+    for stale in sorted(set((out / "forward").glob("*.png")) - set(written)):  # (an earlier, longer GT's: --overwrite)
+        stale.unlink()
+    return written
+
+
 def convert(data_path, fmt: str, out, gt_path=None, calib=None, camera: str = "left") -> list[Path]:
     """``cmax convert``'s work: :func:`export_ecd` (``out`` a folder) or :func:`export_dsec` (``out`` the
-    ``events.h5``, or a folder to hold one)."""
+    ``events.h5``, or a folder to hold one; with ``calib`` its ``rectify_map.h5``, with ``gt_path`` the ``flow``
+    folder beside it: module docstring)."""
     if fmt not in EXPORT_FORMATS:
         raise ExportError(f"unknown layout {fmt!r}; one of {EXPORT_FORMATS}")
     if fmt == "ecd":
         return export_ecd(data_path, out, gt_path, calib, camera)
-    if gt_path is not None or calib is not None:
-        raise ExportError("--gt and --calib apply to --to ecd (a DSEC events.h5 holds events only)")
     out = Path(out)
-    return [export_dsec(data_path, out / "events.h5" if out.suffix.lower() not in (".h5", ".hdf5") else out, camera)]
+    events = out / "events.h5" if out.suffix.lower() not in (".h5", ".hdf5") else out
+    maps = None
+    if gt_path is not None or calib is not None:  # (checked before anything is written)
+        if gt_path is not None and camera != "left":
+            raise ExportError("--gt: MVSEC's flow GT is the left camera's (--camera left)")
+        if gt_path is not None and calib is None:
+            raise ExportError("--gt with --to dsec needs --calib: DSEC's flow GT is on the rectified image, the GT "
+                              "file's on the raw grid, and only the calibration says whether the two are one")
+        with MvsecData(data_path, camera) as data:
+            size = tuple(data.sensor_size)
+        maps = _camera_maps(calib, camera, size)
+        if gt_path is not None and maps[2] > PINHOLE_SHIFT_PX:
+            raise ExportError(f"--gt: the calibration's rectification moves raw pixels by up to {maps[2]:.2f} px: the "
+                              "GT file's flow_dist (raw grid) is not DSEC's flow GT (rectified image); it is written "
+                              "only for cameras without distortion (the simulator's pinhole)")
+    written = [export_dsec(data_path, events, camera)]
+    if maps is not None:
+        written.append(export_rectify_map(maps[0], maps[1], events.parent / "rectify_map.h5"))
+    if gt_path is not None:
+        written += export_dsec_flow_gt(gt_path, events.parent / "flow", size)
+    return written
 

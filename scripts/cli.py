@@ -73,7 +73,16 @@ import numpy as np
 
 from cmax import interrupts
 from cmax.atomic import DISK_FULL
-from cmax.driver import DriverError, InMemorySource, parts_dir_for, run_windows, windows_by_count, windows_by_time
+from cmax.driver import (
+    DriverError,
+    InMemorySource,
+    as_windows,
+    parts_dir_for,
+    run_windows,
+    windows_at,
+    windows_by_count,
+    windows_by_time,
+)
 from cmax.egomotion import RIGID_INITS
 from cmax.events import (
     TIME_UNITS,
@@ -126,6 +135,11 @@ def _add_solve(p: argparse.ArgumentParser) -> None:
     group.add_argument("--window-events", type=int, default=None, metavar="N",
                        help="windows of N events instead (either input: instead of the frame windows of an MVSEC "
                             "file or the --window-ms windows of an event file)")
+    group.add_argument("--windows", default=None, metavar="TIMESTAMPS",
+                       help="event file (.npz, .txt, DSEC events.h5): the windows listed in a text file, lines "
+                            "'from_us, to_us[, file_index]' in microseconds on the events' clock (DSEC's "
+                            "forward_timestamps.txt, or a test sequence's <sequence>.csv; # starts a comment); they "
+                            "may overlap or leave gaps")
     p.add_argument("--jobs", type=int, default=1, metavar="J", help="worker processes (default 1)")
     p.add_argument("--resume", action="store_true",
                    help="continue an interrupted run / reuse finished windows")
@@ -165,6 +179,10 @@ def _add_solve(p: argparse.ArgumentParser) -> None:
                         "(<scene>_{left,right}_{x,y}_map.txt; computed from the calibration, with a note, where the "
                         "folder holds none) before solving, the dense outputs returned on the raw pixel grid (real "
                         "cameras with lens distortion; the simulator's maps are the identity)")
+    p.add_argument("--rectify-map", default=None, metavar="RECTIFY_MAP.h5",
+                   help="--method patch: rectify the events by DSEC's rectify_map.h5 (each raw pixel's rectified x, "
+                        "y) and solve on the rectified image, where DSEC's optical-flow GT is: the flow is returned "
+                        "there (events whose rectified position falls outside the image are dropped)")
     p.add_argument("--rectify-canvas", choices=("image", "covering"), default="image",
                    help="with --rectify: solve on the rectified image (default), or on a larger canvas that "
                         "holds every raw pixel's rectified point (a fisheye's periphery, whose events the "
@@ -824,6 +842,9 @@ def _check_solve_args(args) -> None:
         raise CliError("--rectify applies to the egomotion methods (--method rotation|egomotion|stereo-egomotion)")
     if args.rectify_canvas != "image" and not args.rectify:
         raise CliError("--rectify-canvas needs --rectify")
+    if args.rectify_map is not None and args.method != "patch":
+        raise CliError("--rectify-map applies to --method patch (the egomotion methods rectify with the calibration: "
+                       "--calib ... --rectify)")
 
 
 def _open_input(args):
@@ -835,9 +856,10 @@ def _open_input(args):
     if suffix in _MVSEC_SUFFIXES:
         if args.time_unit is not None:
             raise CliError("--time-unit applies to event files (.npz, .txt; an MVSEC file's times are float seconds)")
-        if args.window_ms is not None:
-            raise CliError("an MVSEC file is split at its grayscale frames (--dt) or into windows of "
-                           "--window-events events; --window-ms applies to event files (.npz, .txt)")
+        for flag, value in (("--window-ms", args.window_ms), ("--windows", args.windows)):
+            if value is not None:
+                raise CliError(f"an MVSEC file is split at its grayscale frames (--dt) or into windows of "
+                               f"--window-events events; {flag} applies to event files (.npz, .txt, DSEC events.h5)")
         camera = args.camera or "left"
         data = MvsecData(path, camera, None if args.sensor_size is None else tuple(args.sensor_size)).open()
         if args.window_events is not None:
@@ -877,7 +899,8 @@ def _open_input(args):
             events = load_event_file(path, size, time_unit=args.time_unit)
             note = (f"sensor size {size[0]}x{size[1]} (H x W) inferred from the largest coordinates; "
                     "give --sensor-size to set it")
-        windows, attrs = _event_file_windows(args, partial(windows_by_count, events), partial(windows_by_time, events))
+        windows, attrs = _event_file_windows(args, partial(windows_by_count, events), partial(windows_by_time, events),
+                                             partial(windows_at, events))
         # (only a unit other than the one the file's times are read in anyway: a resume of a run that gave none
         # matches one that gives that unit, and the other way round)
         if args.time_unit is not None and args.time_unit != default_time_unit(event_file_time_dtype(path)):
@@ -917,15 +940,25 @@ def _open_dsec(args, path: Path):
     if size is None:
         note = (f"sensor size {DSEC_SENSOR_SIZE[0]}x{DSEC_SENSOR_SIZE[1]} (H x W), DSEC's (the file holds none); "
                 "give --sensor-size for another")
-    windows, attrs = _event_file_windows(args, source.windows_by_count, source.windows_by_time)
+    windows, attrs = _event_file_windows(args, source.windows_by_count, source.windows_by_time, source.windows_at)
     return source, windows, {"input_format": "dsec", **attrs}, note
 
 
-def _event_file_windows(args, by_count, by_time):
-    """(windows, attrs) of an event file: ``by_count(N)`` for ``--window-events N``, else ``by_time(seconds)`` for
-    ``--window-ms`` (default 30)."""
+def _event_file_windows(args, by_count, by_time, at):
+    """(windows, attrs) of an event file: ``by_count(N)`` for ``--window-events N``, ``at(spans)`` for ``--windows
+    TIMESTAMPS`` (:func:`cmax.dsec.read_window_spans`), else ``by_time(seconds)`` for ``--window-ms`` (default 30)."""
     if args.window_events is not None:
         return by_count(args.window_events), {"windowing": "events", "window_events": int(args.window_events)}
+    if args.windows is not None:
+        from cmax.dsec import read_window_spans
+
+        spans = read_window_spans(args.windows)
+        windows = at(spans.seconds())
+        if all(w.e1 <= w.e0 for w in as_windows(windows)):  # (every window would be flagged too_few_events)
+            raise CliError(f"--windows {args.windows}: none of its {len(spans)} windows ({spans.from_us.min()} to "
+                           f"{spans.to_us.max()} us) holds an event of {args.events}: are the two on one clock (DSEC: "
+                           "the events' t plus t_offset, microseconds)?")
+        return windows, {"windowing": "list", "windows_file": str(Path(args.windows).resolve())}
     window_ms = 30.0 if args.window_ms is None else float(args.window_ms)
     return by_time(window_ms * 1e-3), {"windowing": "time", "window_ms": window_ms}
 
@@ -998,11 +1031,14 @@ def _run_solve(args) -> int:
               "options' units (--window-ms is in milliseconds)", file=sys.stderr)
     if args.method == "patch":
         solver = partial(solve_patch_flow, config=config)
+        rectified = {}
+        if args.rectify_map is not None:
+            solver, rectified = _on_rectified_grid(solver, args.rectify_map, source.sensor_size)
         if args.flicker_filter:
             from cmax.flicker import FlickerFiltered
 
             solver = FlickerFiltered(solver, args.flicker_hz)
-        method_attrs = {"method": "patch_flow", "solver": config.to_attrs()}
+        method_attrs = {"method": "patch_flow", "solver": config.to_attrs(), **rectified}
         min_events = config.min_events
     else:
         solver, method_attrs = _egomotion_solver(args, source, config)
@@ -1073,6 +1109,18 @@ def _run_solve(args) -> int:
 #: Statuses of windows flagged before a solver asks the rotation source (their events), or failed: they say
 #: nothing of whether the gyroscope covers them.
 _FLAGGED_BEFORE_GYRO = frozenset({"zero_duration", "too_few_events", "too_few_pixels", "invalid_events", "error"})
+
+
+def _on_rectified_grid(solver, map_path, sensor_size):
+    """(``solver`` on the events rectified by a DSEC ``rectify_map.h5``, its outputs on the rectified image:
+    :class:`cmax.rectified.OnRectifiedGrid`; the result's attributes saying so)."""
+    from cmax.dsec import read_rectify_map
+    from cmax.rectified import OnRectifiedGrid
+    from eval.calibration import rectify_events
+
+    map_x, map_y = read_rectify_map(map_path, tuple(sensor_size))
+    return (OnRectifiedGrid(solver, partial(rectify_events, map_x=map_x, map_y=map_y)),
+            {"rectify_map_file": str(Path(map_path).resolve()), "flow_grid": "rectified"})
 
 
 def _had_gyro(status: str) -> bool:
@@ -1845,6 +1893,73 @@ def _run_evaluate_poses(args) -> int:
     return 0 if scored else 1
 
 
+# -- DSEC optical flow -------------------------------------------------------------------------------------
+
+def _add_evaluate_dsec_flow(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--pred", required=True, metavar="RESULT.h5",
+                   help="a flow result on DSEC's windows and rectified grid (cmax solve EVENTS.h5 --windows "
+                        "forward_timestamps.txt --rectify-map rectify_map.h5)")
+    p.add_argument("--gt", required=True, metavar="FLOW_DIR",
+                   help="a DSEC training sequence's flow folder (forward/NNNNNN.png and forward_timestamps.txt)")
+    p.add_argument("--ok-only", action="store_true",
+                   help="score only the result's ok windows (default: every GT window the result has, a flagged "
+                        "one with the zero flow it holds, as a submission carries it)")
+    p.add_argument("--out", default=None, metavar="SCORES.json", help="also write the scores (per window too) as JSON")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
+
+
+def _run_evaluate_dsec_flow(args) -> int:
+    from eval.dsec_flow import DsecFlowError, evaluate_dsec_flow
+
+    _out_file(args.out, example="scores.json")
+    _refuse_existing([args.out] if args.out else [], args.overwrite, "evaluate-dsec-flow")
+    try:
+        m = evaluate_dsec_flow(args.pred, args.gt, args.out, ok_only=args.ok_only)
+    except DsecFlowError as exc:
+        raise CliError(str(exc)) from exc
+    print(f"cmax evaluate-dsec-flow: {args.pred} on {args.gt}: {m['n_scored']} of {m['n_gt_windows']} GT windows "
+          f"scored" + (f" ({len(m['missing'])} not in the result)" if m["missing"] else "")
+          + (f" -> {args.out}" if args.out else ""))
+    for name in ("pooled", "window_mean"):
+        f = m[name]
+        print(f"  {name:<11}  EPE {f['epe_px']:.3f} px  1PE {f['1pe_percent']:.2f} %  2PE {f['2pe_percent']:.2f} %  "
+              f"3PE {f['3pe_percent']:.2f} %  AE {f['ae_deg']:.3f} deg")
+    return 0
+
+
+def _add_export_dsec_flow(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--pred", required=True, metavar="RESULT.h5",
+                   help="a flow result on the test sequence's windows (cmax solve EVENTS.h5 --windows SEQUENCE.csv "
+                        "--rectify-map rectify_map.h5)")
+    p.add_argument("--windows", required=True, metavar="SEQUENCE.csv",
+                   help="the test sequence's timestamps (from_timestamp_us, to_timestamp_us, file_index)")
+    p.add_argument("--out", required=True, metavar="DIR",
+                   help="the sequence's submission folder (DIR/<file_index>.png, DSEC's 16-bit flow PNGs)")
+    p.add_argument("--overwrite", action="store_true", help="replace PNGs there already")
+
+
+def _run_export_dsec_flow(args) -> int:
+    from cmax.dsec import DsecFormatError, read_window_spans
+    from eval.dsec_flow import DsecFlowError, write_submission
+
+    _out_folder(args.out)
+    try:
+        spans = read_window_spans(args.windows)
+    except DsecFormatError as exc:
+        raise CliError(str(exc)) from exc
+    if spans.file_index is not None:
+        _refuse_existing([Path(args.out) / f"{int(i):06d}.png" for i in spans.file_index], args.overwrite,
+                         "export-dsec-flow")
+    try:
+        done = write_submission(args.pred, args.windows, args.out)
+    except DsecFlowError as exc:
+        raise CliError(str(exc)) from exc
+    print(f"cmax export-dsec-flow: {len(done['written'])} flow PNGs -> {done['out']}"
+          + (f" ({done['flagged']} of flagged windows, with the flow the result holds for them)" if done["flagged"]
+             else ""))
+    return 0
+
+
 # -- convert ----------------------------------------------------------------------------------------------
 
 def _add_convert(p: argparse.ArgumentParser) -> None:
@@ -1854,9 +1969,13 @@ def _add_convert(p: argparse.ArgumentParser) -> None:
                         "dsec: a DSEC events.h5")
     p.add_argument("--out", required=True, metavar="OUT",
                    help="ecd: the folder to write; dsec: the events.h5 (or a folder to write it in)")
-    p.add_argument("--gt", default=None, metavar="GT", help="ecd: the *_gt.hdf5 whose poses become groundtruth.txt")
+    p.add_argument("--gt", default=None, metavar="GT",
+                   help="ecd: the *_gt.hdf5 whose poses become groundtruth.txt; dsec (with --calib, a camera "
+                        "without distortion): its flow_dist becomes DSEC's flow GT, flow/forward/NNNNNN.png and "
+                        "flow/forward_timestamps.txt beside the events.h5")
     p.add_argument("--calib", default=None, metavar="DIR_or_YAML",
-                   help="ecd: the calibration whose camera becomes calib.txt (radtan or no distortion)")
+                   help="ecd: the calibration whose camera becomes calib.txt (radtan or no distortion); dsec: whose "
+                        "rectification maps become rectify_map.h5 beside the events.h5")
     p.add_argument("--camera", choices=("left", "right"), default="left", help="the camera written (default left)")
     p.add_argument("--overwrite", action="store_true", help="replace files there already")
 
@@ -1869,12 +1988,20 @@ def _run_convert(args) -> int:
         targets = [out / n for n in ("events.txt", "calib.txt", "imu.txt", "groundtruth.txt")]
     else:
         targets = [out / "events.h5" if out.suffix.lower() not in (".h5", ".hdf5") else out]
+        if args.calib is not None:
+            targets.append(targets[0].parent / "rectify_map.h5")
+        if args.gt is not None:
+            targets.append(targets[0].parent / "flow")
     _refuse_existing(targets, args.overwrite, "convert")
     try:
         written = convert(args.data, args.to, out, gt_path=args.gt, calib=args.calib, camera=args.camera)
     except ExportError as exc:
         raise CliError(str(exc)) from exc
-    print(f"cmax convert: {args.data} ({args.camera}) as {args.to}: " + ", ".join(str(p) for p in written))
+    pngs = [p for p in written if p.suffix == ".png"]  # (DSEC's flow GT: one per GT frame)
+    listed = [str(p) for p in written if p.suffix != ".png"]
+    if pngs:
+        listed.append(f"{len(pngs)} flow PNGs in {pngs[0].parent}")
+    print(f"cmax convert: {args.data} ({args.camera}) as {args.to}: " + ", ".join(listed))
     return 0
 
 
@@ -1918,6 +2045,10 @@ COMMANDS = [
      _run_evaluate),
     ("evaluate-poses", "score an egomotion result against camera poses in a text file (TUM format: ARRE, ARPE)",
      _add_evaluate_poses, _run_evaluate_poses),
+    ("evaluate-dsec-flow", "score a flow result on DSEC's optical-flow GT (EPE, 1PE-3PE, AE)",
+     _add_evaluate_dsec_flow, _run_evaluate_dsec_flow),
+    ("export-dsec-flow", "a flow result as DSEC's optical-flow submission PNGs", _add_export_dsec_flow,
+     _run_export_dsec_flow),
     ("tables", "the paper's result tables from evaluation folders", _add_tables, _run_tables),
     ("convert", "an MVSEC-format sequence in another dataset's layout (the Event Camera Dataset's, DSEC's)",
      _add_convert, _run_convert),

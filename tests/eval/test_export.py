@@ -68,9 +68,55 @@ def test_dsec_file_reads_back(sim, tmp_path, monkeypatch, capsys):
     assert idx.size == t[-1] // 1000 + 1
     for ms, i in enumerate(idx):  # DSEC's definition: t[i] >= ms * 1000 > t[i - 1]
         assert (i == t.size or t[i] >= ms * 1000) and (i == 0 or t[i - 1] < ms * 1000)
-    assert main(["convert", str(sim["data"]), "--to", "dsec", "--out", str(tmp_path / "x.h5"), "--gt",
+    assert main(["convert", str(sim["data"]), "--to", "dsec", "--out", str(tmp_path / "x" / "x.h5"), "--gt",
                  str(sim["gt"])]) == 2
-    assert "--gt and --calib apply to --to ecd" in capsys.readouterr().err
+    assert "--gt with --to dsec needs --calib" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()  # (refused before anything is written)
+
+
+def test_dsec_flow_gt_and_rectify_map(sim, tmp_path, monkeypatch, capsys):
+    """With --gt and --calib: rectify_map.h5 (the simulator's identity maps) and the GT flow_dist as DSEC's flow
+    PNGs, each equal to the GT file's frame to DSEC's 1/128 px, valid where nonzero, with their windows."""
+    from cmax.dsec import read_rectify_map, read_window_spans
+    from eval.calibration import calibration_maps
+    from eval.dsec_flow import find_flow_gt, read_flow_png
+
+    out = tmp_path / "seq" / "events.h5"
+    assert main(["convert", str(sim["data"]), "--to", "dsec", "--out", str(out), "--gt", str(sim["gt"]), "--calib",
+                 str(sim["calib_dir"])]) == 0
+    text = capsys.readouterr().out
+    assert "rectify_map.h5" in text and "flow PNGs in" in text
+    with MvsecGT(sim["gt"]) as gt:
+        size, ts = gt.sensor_size, gt.flow_dist_ts
+        flows = [gt.flow_dist(i) for i in range(ts.size - 1)]
+    mx, my = read_rectify_map(tmp_path / "seq" / "rectify_map.h5", size)
+    maps = calibration_maps(sim["camchain"], need_right=False)
+    np.testing.assert_allclose(mx, maps.left_x, rtol=0, atol=1e-4)
+    np.testing.assert_allclose(my, maps.left_y, rtol=0, atol=1e-4)
+    files, spans = find_flow_gt(tmp_path / "seq" / "flow")
+    assert len(files) == len(flows) == ts.size - 1 >= 3
+    np.testing.assert_array_equal(spans.from_us, np.round(ts[:-1] * 1e6).astype(np.int64))
+    np.testing.assert_array_equal(spans.to_us, np.round(ts[1:] * 1e6).astype(np.int64))
+    for path, flow in zip(files, flows, strict=True):
+        got, valid = read_flow_png(path)
+        np.testing.assert_array_equal(valid, np.any(flow != 0, axis=0))
+        np.testing.assert_allclose(got[:, valid], flow[:, valid], rtol=0, atol=0.5 / 128 + 1e-6)
+    assert any(np.any(f) for f in flows)
+    # written again over a longer GT's (--overwrite): the PNGs beyond it go, so PNGs and windows stay paired
+    (tmp_path / "seq" / "flow" / "forward" / "000099.png").write_bytes(files[0].read_bytes())
+    assert main(["convert", str(sim["data"]), "--to", "dsec", "--out", str(out), "--gt", str(sim["gt"]), "--calib",
+                 str(sim["calib_dir"]), "--overwrite"]) == 0
+    assert [p.name for p in find_flow_gt(tmp_path / "seq" / "flow")[0]] == [p.name for p in files]
+    assert read_window_spans(tmp_path / "seq" / "flow" / "forward_timestamps.txt").from_us.size == len(files)
+    # a calibration whose rectification moves pixels: no flow GT (raw grid and rectified image differ)
+    monkeypatch.setattr(export, "_camera_maps", lambda calib, camera, size: (mx + 0.5, my, 0.5))
+    rc = main(["convert", str(sim["data"]), "--to", "dsec", "--out", str(tmp_path / "fish" / "events.h5"), "--gt",
+               str(sim["gt"]), "--calib", str(sim["calib_dir"])])
+    err = capsys.readouterr().err
+    assert rc == 2 and "moves raw pixels by up to 0.50 px" in err and not (tmp_path / "fish").exists()
+    assert main(["convert", str(sim["data"]), "--to", "dsec", "--out", str(out), "--calib",
+                 str(sim["calib_dir"])]) == 2
+    assert "exists; pass --overwrite" in capsys.readouterr().err
 
 
 def test_a_fisheye_has_no_calib_txt(sim, tmp_path, capsys):
