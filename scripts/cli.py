@@ -40,6 +40,11 @@ where the folder has none), the dense outputs on the raw grid (:mod:`cmax.rectif
 scores a result file against MVSEC ground truth (:func:`eval.evaluate.evaluate_flow`): writes
 ``DIR/metrics.json`` and ``DIR/figures/``; ``--resume`` continues an interrupted run.
 
+``cmax evaluate-dsec-flow --pred RESULT.h5 --gt FLOW_DIR`` scores a flow result on DSEC's optical-flow GT (EPE,
+1PE-3PE, AE: :mod:`eval.dsec_flow`); the result solved on DSEC's windows and rectified grid, ``cmax solve events.h5
+--windows forward_timestamps.txt --rectify-map rectify_map.h5``. ``cmax export-dsec-flow --pred RESULT.h5 --windows
+SEQUENCE.csv --out DIR`` writes a test sequence's submission PNGs.
+
 ``cmax tables DIR [DIR ...] [--format markdown|latex] [--published] [--out FILE]`` prints the paper's
 tables from the ``metrics.json`` files under the folders (:func:`eval.tables.tables_from_dirs`);
 ``--sequences SEQ ...`` makes the flow table's columns other sequences (simulated ones, say).
