@@ -5,7 +5,9 @@ files (``davis/<camera>/events``), MVSEC ground-truth files (``davis/left/`` dep
 (``cmax solve`` / ``predict`` / ``baseline``; their settings with values), checkpoints (``cmax train``, either
 network), calibration folders (a ``camchain*.yaml``; an IMU noise yaml beside it is named), evaluation folders
 (``metrics.json``), training runs (``checkpoint.pt``), the part files of an unfinished solve / predict
-(``RESULT.h5.parts``) or evaluation (``.evaluate_parts``) and folders of sequences (``*_data.hdf5``).
+(``RESULT.h5.parts``) or evaluation (``.evaluate_parts``), folders of sequences (``*_data.hdf5``), and DSEC's
+optical-flow files: a sequence's ``flow`` folder (``forward/`` PNGs and ``forward_timestamps.txt``), a timestamp
+file (``forward_timestamps.txt``, a test sequence's ``.csv``), a 16-bit flow PNG and ``rectify_map.h5``.
 :func:`describe` returns the facts as a JSON-able dict, :func:`format_info` as lines for a person. The command
 goes on past a path it cannot describe (said on stderr) and then exits with status 2.
 """
@@ -96,6 +98,56 @@ def _dsec_events(path: Path) -> dict:
         if n:
             out.update(first_s=ev.time_s(0), last_s=ev.time_s(n - 1))
     return out
+
+
+def _timestamps(path: Path) -> dict:
+    """A DSEC timestamp file (:func:`cmax.dsec.read_window_spans`): its windows, their span and lengths."""
+    from cmax.dsec import read_window_spans
+
+    spans = read_window_spans(path)
+    length = (spans.to_us - spans.from_us) * 1e-3
+    return {"kind": "dsec_timestamps", "windows": len(spans), "first_s": int(spans.from_us.min()) * 1e-6,
+            "last_s": int(spans.to_us.max()) * 1e-6, "window_ms_min": float(length.min()),
+            "window_ms_max": float(length.max()), "file_index": spans.file_index is not None}
+
+
+def _flow_png(path: Path) -> dict:
+    """A PNG: DSEC's 16-bit flow encoding (valid pixels, flow size) where it is 16-bit RGB, else its shape."""
+    from eval.dsec_flow import decode_flow_png
+    from eval.png16 import read_png
+
+    a = read_png(path)
+    out = {"kind": "png", "shape": list(a.shape), "bit_depth": 16 if a.dtype == np.uint16 else 8}
+    if a.ndim == 3 and a.shape[2] == 3 and a.dtype == np.uint16:
+        flow, valid = decode_flow_png(a, str(path))
+        mag = np.hypot(flow[0], flow[1])[valid]
+        out.update(kind="dsec_flow_png", valid_fraction=float(valid.mean()),
+                   mean_flow_px=float(mag.mean()) if mag.size else None,
+                   max_flow_px=float(mag.max()) if mag.size else None)
+    return out
+
+
+def _flow_gt(path: Path) -> dict:
+    """A DSEC sequence's ``flow`` folder (:func:`eval.dsec_flow.find_flow_gt`): its windows and PNGs."""
+    from eval.dsec_flow import find_flow_gt
+
+    files, spans = find_flow_gt(path)
+    first = _flow_png(files[0])
+    return {**_timestamps(spans.path), "kind": "dsec_flow_gt", "pngs": len(files),
+            "shape": first["shape"][:2], "first_valid_fraction": first.get("valid_fraction")}
+
+
+def _rectify_map(path: Path) -> dict:
+    """DSEC's ``rectify_map.h5`` (:func:`cmax.dsec.read_rectify_map`): its size and how far it moves pixels."""
+    from cmax.dsec import read_rectify_map
+
+    mx, my = read_rectify_map(path)
+    h, w = mx.shape
+    yy, xx = np.mgrid[0:h, 0:w]
+    outside = (mx < -0.5) | (mx > w - 0.5) | (my < -0.5) | (my > h - 0.5)
+    shift = float(np.max(np.hypot(mx - xx, my - yy)))
+    return {"kind": "dsec_rectify_map", "sensor_size": [h, w], "max_shift_px": shift,
+            "outside_fraction": float(outside.mean())}
 
 
 def _shaped(path: Path, ds: h5py.Dataset, ndim: int, layout: str) -> h5py.Dataset:
@@ -348,6 +400,9 @@ def describe(path: str | os.PathLike, time_unit: str | None = None) -> dict:
         elif (path / ".evaluate_parts").is_dir():
             done = _lines(path / ".evaluate_parts" / "windows.jsonl")
             facts = {"kind": "unfinished_evaluation", "windows_done": done}
+        elif (path / "forward_timestamps.txt").is_file() or (
+                path.name == "forward" and (path.parent / "forward_timestamps.txt").is_file()):
+            facts = _flow_gt(path)
         elif any(path.glob("*_data.hdf5")):
             names = sorted(p.name[:-len("_data.hdf5")] for p in path.glob("*_data.hdf5"))
             facts = {"kind": "sequences", "sequences": names}
@@ -358,6 +413,10 @@ def describe(path: str | os.PathLike, time_unit: str | None = None) -> dict:
         raise InfoError(f"{path}: not a regular file or folder")
     elif path.name.lower() == "calib.txt" and _is_calib_txt(path):  # (the Event Camera Dataset's; 4 numbers
         facts = _calibration(path)  # would read as one event too)
+    elif path.name.lower() == "forward_timestamps.txt" or path.suffix.lower() == ".csv":  # (DSEC's windows)
+        facts = _timestamps(path)
+    elif path.suffix.lower() == ".png":
+        facts = _flow_png(path)
     elif path.suffix.lower() == ".npz" or is_event_text(path):
         facts = _event_file(path, time_unit)
     elif path.suffix.lower() in (".pt", ".pth"):
@@ -380,6 +439,8 @@ def describe(path: str | os.PathLike, time_unit: str | None = None) -> dict:
                 kind = None
             elif is_dsec_events(f):
                 kind = "dsec"
+            elif isinstance(f.get("rectify_map"), h5py.Dataset):
+                kind = "rectify_map"
             else:
                 raise InfoError(f"{path}: an HDF5 file that is no result file (flow_px_per_s, status), MVSEC "
                                 f"data (davis/<camera>/events), ground truth (davis/left/...) or DSEC events "
@@ -388,6 +449,8 @@ def describe(path: str | os.PathLike, time_unit: str | None = None) -> dict:
             facts = _result(path)
         elif kind == "dsec":
             facts = _dsec_events(path)
+        elif kind == "rectify_map":
+            facts = _rectify_map(path)
     return {"path": str(path), **facts}
 
 
@@ -416,6 +479,29 @@ def format_info(facts: dict) -> list[str]:
         return [f"{path}: DSEC event file", f"  {facts['events']:,} events{_seconds(facts)} (t_offset "
                 f"{facts['t_offset_us']} us), sensor {facts['sensor_size'][0]} x {facts['sensor_size'][1]} (H x W, "
                 "DSEC's: the file holds none)"]
+    if kind in ("dsec_timestamps", "dsec_flow_gt"):
+        what = ("DSEC flow GT" if kind == "dsec_flow_gt" else "DSEC timestamp file") + (
+            " (with file_index: a test sequence's)" if facts["file_index"] else "")
+        lines = [f"{path}: {what}", f"  {facts['windows']} windows{_seconds(facts)}, each "
+                 f"{facts['window_ms_min']:.1f}-{facts['window_ms_max']:.1f} ms"]
+        if kind == "dsec_flow_gt":
+            valid = facts["first_valid_fraction"]
+            lines.append(f"  {facts['pngs']} flow PNGs of {facts['shape'][0]} x {facts['shape'][1]} (H x W)"
+                         + ("" if valid is None else f"; the first valid on {100 * valid:.1f} % of its pixels"))
+        return lines
+    if kind == "dsec_flow_png":
+        mean = facts["mean_flow_px"]
+        return [f"{path}: DSEC flow PNG (16-bit), {facts['shape'][0]} x {facts['shape'][1]} (H x W)",
+                f"  valid on {100 * facts['valid_fraction']:.1f} % of its pixels"
+                + ("" if mean is None else f"; flow mean {mean:.2f} px, largest {facts['max_flow_px']:.2f} px")]
+    if kind == "png":
+        channels = facts["shape"][2] if len(facts["shape"]) == 3 else 1
+        return [f"{path}: PNG image, {facts['shape'][0]} x {facts['shape'][1]} (H x W), {channels} channel(s) of "
+                f"{facts['bit_depth']} bits (not DSEC's flow encoding, which is 16-bit RGB)"]
+    if kind == "dsec_rectify_map":
+        return [f"{path}: DSEC rectification map, {facts['sensor_size'][0]} x {facts['sensor_size'][1]} (H x W)",
+                f"  moves raw pixels by up to {facts['max_shift_px']:.2f} px; "
+                f"{100 * facts['outside_fraction']:.1f} % of them land outside the rectified image"]
     if kind == "mvsec_data":
         lines = [f"{path}: MVSEC data file"]
         for cam, e in facts["cameras"].items():

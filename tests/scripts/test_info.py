@@ -349,3 +349,45 @@ def test_one_camera_calibrations(tmp_path, capsys):
     other.write_text("0.5 10 20 1\n")
     rc, out, err = cli(capsys, other)
     assert rc == 0 and f"{other}: events (txt)" in out, err
+
+
+def test_dsec_flow_files(tmp_path, capsys):
+    """DSEC's flow folder, timestamp files, a flow PNG (and another PNG) and rectify_map.h5, each described with
+    figures computed here."""
+    from eval.dsec_flow import write_flow_png
+    from eval.png16 import write_png
+
+    root = tmp_path / "flow"
+    (root / "forward").mkdir(parents=True)
+    flow = np.zeros((2, 4, 5))
+    flow[0, 1, 2], flow[1, 3, 4] = 3.0, -4.0
+    valid = np.zeros((4, 5), bool)
+    valid[1, 2] = valid[3, 4] = valid[0, 0] = True
+    for i in range(2):
+        write_flow_png(root / "forward" / f"{2 * i:06d}.png", flow, valid)
+    (root / "forward_timestamps.txt").write_text("# from_timestamp_us, to_timestamp_us\n1000000, 1100000\n"
+                                                 "1100000, 1250000\n")
+    rc, out, err = cli(capsys, root, root / "forward", root / "forward_timestamps.txt", root / "forward" / "000000.png")
+    assert rc == 0, err
+    assert out.count(": DSEC flow GT\n  2 windows, 1.000000-1.250000 s (0.250 s), each 100.0-150.0 ms\n"
+                     "  2 flow PNGs of 4 x 5 (H x W); the first valid on 15.0 % of its pixels") == 2, out
+    assert "forward_timestamps.txt: DSEC timestamp file\n  2 windows" in out
+    assert "000000.png: DSEC flow PNG (16-bit), 4 x 5 (H x W)\n  valid on 15.0 % of its pixels; flow mean 2.33 px, " \
+           "largest 4.00 px" in out
+    csv = tmp_path / "zurich_city_12_a.csv"
+    csv.write_text("# from_timestamp_us, to_timestamp_us, file_index\n10, 20, 820\n")
+    write_png(tmp_path / "grey.png", np.zeros((3, 2), np.uint8))
+    m = np.stack(np.meshgrid(np.arange(5.0), np.arange(4.0)), axis=-1)  # (the identity, then shifted)
+    m[..., 0] += 0.75
+    m[0, 0] = (-3.0, 0.0)
+    with h5py.File(tmp_path / "rectify_map.h5", "w") as f:
+        f["rectify_map"] = m
+    rc, out, err = cli(capsys, csv, tmp_path / "grey.png", tmp_path / "rectify_map.h5")
+    assert rc == 0, err
+    assert "DSEC timestamp file (with file_index: a test sequence's)" in out
+    assert "grey.png: PNG image, 3 x 2 (H x W), 1 channel(s) of 8 bits" in out
+    assert "DSEC rectification map, 4 x 5 (H x W)\n  moves raw pixels by up to 3.00 px; 25.0 % of them land outside" \
+        in out  # (x + 0.75 puts column 4 beyond 4.5, and (0, 0) goes to -3: 5 of 20)
+    (root / "forward" / "000002.png").unlink()
+    rc, _, err = cli(capsys, root)
+    assert rc == 2 and "1 PNG(s), but" in err
