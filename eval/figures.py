@@ -7,6 +7,8 @@
   after (predicted flow) motion compensation (paper eq. 4 with ``t_ref = t0``; images from
   :func:`eval.figures_solve.warped_event_image`).
 * :func:`save_flow_figure`: a single flow field coloured by direction, with the inset.
+* :func:`save_flow_error_figure`: a predicted flow against a GT with a validity mask (DSEC's): the GT on its
+  valid pixels, the prediction, and the endpoint-error map.
 * :func:`save_trajectory_figure`: GT vs estimated camera positions (two planar projections and the
   per-axis positions over time), from position arrays.
 * :func:`save_egomotion_errors_figure`: each window's ARPE and ARRE over the sequence, above its GT
@@ -34,6 +36,7 @@ __all__ = [
     "save_depth_figure",
     "save_egomotion_errors_figure",
     "save_figure_png",
+    "save_flow_error_figure",
     "save_flow_figure",
     "save_trajectory_figure",
     "save_window_figure",
@@ -144,6 +147,48 @@ def save_flow_figure(path: str | os.PathLike, flow_px, mask=None, title: str | N
     return save_figure_png(fig, path)
 
 
+def _error_panel(plt, fig, ax, gt, pred, mask, max_ee_px: float | None, label: str = "AEE") -> None:
+    """The endpoint error of ``pred`` against ``gt`` on ``mask`` (black elsewhere), its mean in the title; the
+    colour scale tops at ``max_ee_px`` (default the 99th percentile)."""
+    ee = np.sqrt((pred[0] - gt[0]) ** 2 + (pred[1] - gt[1]) ** 2)
+    ee_shown = np.where(mask & np.isfinite(ee), ee, np.nan)
+    if max_ee_px is None:
+        vals = ee_shown[np.isfinite(ee_shown)]
+        max_ee_px = float(np.percentile(vals, 99)) if vals.size else 1.0
+        max_ee_px = max_ee_px if max_ee_px > 0 else 1.0
+    cmap = plt.get_cmap("inferno").with_extremes(bad="black")
+    im = ax.imshow(ee_shown, cmap=cmap, vmin=0, vmax=max_ee_px, interpolation="nearest")
+    vals = ee[mask & np.isfinite(ee)]
+    mean = f"{label} {vals.mean():.3f} px over {vals.size} px" if vals.size else "no evaluated pixel"
+    ax.set_title(f"endpoint error [px]\n{mean}", fontsize=8)
+    ax.set_xticks([])
+    ax.set_yticks([])
+    fig.colorbar(im, ax=ax, fraction=0.046, pad=0.02)
+
+
+def save_flow_error_figure(path: str | os.PathLike, gt_px, pred_px, valid, *, title: str | None = None,
+                           max_ee_px: float | None = None) -> Path:
+    """PNG of a predicted flow against a GT with a validity mask (DSEC's): the GT on its valid pixels, the
+    prediction everywhere (one colour scale), and the endpoint error on the valid pixels.
+
+    Args: gt_px, pred_px: (2, H, W) displacements [px]; valid: (H, W) bool; title; max_ee_px: top of the error
+    colour scale (default the 99th percentile)."""
+    plt = _pyplot()
+    gt = _flow("gt_px", gt_px)
+    pred = _flow("pred_px", pred_px, gt.shape[1:])
+    ok = _mask("valid", valid, gt.shape[1:])
+    h, w = gt.shape[1:]
+    fig, axes = plt.subplots(1, 3, figsize=(3 * 2.9, 2.9 * h / w + 0.9), squeeze=False)
+    axes = axes[0]
+    gt_mag = np.hypot(gt[0], gt[1])[ok & np.isfinite(gt).all(0)]
+    shared = float(np.percentile(gt_mag, 99)) if gt_mag.size else 0.0
+    shared = flow_panel(axes[0], gt, ok, shared if shared > 0 else None,
+                        f"GT flow ({100 * ok.mean():.1f} % of the pixels valid)")
+    flow_panel(axes[1], pred, None, shared, "predicted flow", wheel=False)
+    _error_panel(plt, fig, axes[2], gt, pred, ok, max_ee_px, "EPE")
+    return _save_titled(fig, path, title)
+
+
 def save_window_figure(path: str | os.PathLike, gt_px, pred_px, event_count, eval_mask=None, *,
                        events=None, flow_px_per_s=None, t_ref_s: float | None = None,
                        title: str | None = None, max_ee_px: float | None = None) -> Path:
@@ -188,20 +233,7 @@ def save_window_figure(path: str | os.PathLike, gt_px, pred_px, event_count, eva
     shared = shared if shared > 0 else None
     shared = flow_panel(axes[1], gt, has_events, shared, "GT flow (pixels with events)")
     flow_panel(axes[2], pred, has_events, shared, "predicted flow", wheel=False)
-    ee = np.sqrt((pred[0] - gt[0]) ** 2 + (pred[1] - gt[1]) ** 2)
-    ee_shown = np.where(em & np.isfinite(ee), ee, np.nan)
-    if max_ee_px is None:
-        vals = ee_shown[np.isfinite(ee_shown)]
-        max_ee_px = float(np.percentile(vals, 99)) if vals.size else 1.0
-        max_ee_px = max_ee_px if max_ee_px > 0 else 1.0
-    cmap = plt.get_cmap("inferno").with_extremes(bad="black")
-    im = axes[3].imshow(ee_shown, cmap=cmap, vmin=0, vmax=max_ee_px, interpolation="nearest")
-    vals = ee[em & np.isfinite(ee)]
-    aee = f"AEE {vals.mean():.3f} px over {vals.size} px" if vals.size else "no evaluated pixel"
-    axes[3].set_title(f"endpoint error [px]\n{aee}", fontsize=8)
-    axes[3].set_xticks([])
-    axes[3].set_yticks([])
-    fig.colorbar(im, ax=axes[3], fraction=0.046, pad=0.02)
+    _error_panel(plt, fig, axes[3], gt, pred, em, max_ee_px)
     if warp:
         before = warped_event_image(events, None, float(t_ref_s), shape)
         after = warped_event_image(events, flow_px_per_s, float(t_ref_s), shape)

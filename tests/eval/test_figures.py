@@ -92,6 +92,36 @@ def test_window_figure_png_and_error_map(tmp_path, monkeypatch):
     assert f"{ee[count > 0].mean():.3f}" in captured["axes"][3].get_title()
 
 
+def test_flow_error_figure_shows_the_valid_pixels_error(tmp_path, monkeypatch):
+    """``save_flow_error_figure`` (DSEC's GT with its valid mask): the error map is the endpoint error on the valid
+    pixels, NaN elsewhere, its mean in the title; the prediction panel covers every pixel."""
+    from eval.figures import save_flow_error_figure
+
+    gt, pred, count = flows()
+    valid = count > 0
+    captured = {}
+    import eval.figures as figmod
+
+    real = figmod.save_figure_png
+
+    def spy(fig, path, dpi=110):
+        captured["axes"] = fig.axes
+        captured["ee"] = np.ma.filled(fig.axes[2].images[0].get_array().astype(float), np.nan)
+        captured["pred"] = np.asarray(fig.axes[1].images[0].get_array())
+        return real(fig, path, dpi)
+
+    monkeypatch.setattr(figmod, "save_figure_png", spy)
+    check_png(save_flow_error_figure(tmp_path / "e.png", gt, pred, valid, title="t"))
+    ee = np.sqrt(((pred - gt) ** 2).sum(0))
+    np.testing.assert_allclose(captured["ee"][valid], ee[valid])
+    assert np.all(np.isnan(captured["ee"][~valid]))
+    assert f"EPE {ee[valid].mean():.3f} px over {int(valid.sum())} px" in captured["axes"][2].get_title()
+    moving = np.hypot(*pred) > 0
+    assert np.all(captured["pred"][moving & ~valid].max(axis=-1) > 0)  # (not blacked out where the GT is invalid)
+    with pytest.raises(FigureError, match="valid"):
+        save_flow_error_figure(tmp_path / "x.png", gt, pred, valid[:-1])
+
+
 def test_window_figure_with_warped_events(tmp_path):
     rng = np.random.default_rng(1)
     n = 400
