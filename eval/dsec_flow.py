@@ -231,7 +231,8 @@ def write_submission(pred_path: str | os.PathLike, windows: str | os.PathLike, o
     """A test sequence's submission folder ``out_dir``: for each line of ``windows`` (its ``<sequence>.csv``,
     ``from_timestamp_us, to_timestamp_us, file_index``) the result's window of that span, its displacement written
     as ``<file_index:06d>.png`` (module docstring). A :class:`DsecFlowError`, before anything is written, where the
-    file has no file_index column or the result lacks a window. Returns ``{"written", "flagged", "out"}``."""
+    file has no file_index column or repeats one, or the result lacks a window. Returns ``{"written", "flagged",
+    "out"}``."""
     try:
         spans = read_window_spans(windows)
     except DsecFormatError as exc:
@@ -239,6 +240,12 @@ def write_submission(pred_path: str | os.PathLike, windows: str | os.PathLike, o
     if spans.file_index is None:
         raise DsecFlowError(f"{windows}: no file_index column (a test sequence's .csv lists 'from_timestamp_us, "
                             "to_timestamp_us, file_index')")
+    names, first = np.unique(spans.file_index, return_index=True)
+    if names.size < len(spans):  # (two windows would be written to one PNG, the first lost without a word)
+        j = int(np.setdiff1d(np.arange(len(spans)), first)[0])
+        i = int(np.flatnonzero(spans.file_index == spans.file_index[j])[0])
+        raise DsecFlowError(f"{windows}: line {spans.lines[j]} repeats file_index {int(spans.file_index[j])} of line "
+                            f"{spans.lines[i]}: each window is written to its own <file_index>.png")
     pred = read_result(pred_path, load_flow=False)
     _rectified_result(pred, pred_path)
     index = _result_windows(pred)

@@ -180,3 +180,16 @@ def test_submission_pngs_named_by_file_index(tmp_path):
     csv.write_text(f"{spans[0][0]}, {spans[0][1]}\n")
     with pytest.raises(DsecFlowError, match="no file_index column"):
         write_submission(pred, csv, tmp_path / "sub2")
+
+
+def test_submission_refuses_a_repeated_file_index(tmp_path):
+    """Two lines of one file_index would both be written to one PNG (the first lost): refused, naming both lines,
+    before anything is written."""
+    spans, gts, valids, preds, rates = _case(tmp_path, seed=5)
+    pred = _result(tmp_path / "r.h5", spans, rates)
+    csv = tmp_path / "seq.csv"
+    csv.write_text("# from_timestamp_us, to_timestamp_us, file_index\n"
+                   + "".join(f"{a}, {b}, {i}\n" for (a, b), i in zip(spans, [7, 9, 7, 11], strict=True)))
+    with pytest.raises(DsecFlowError, match="seq.csv: line 4 repeats file_index 7 of line 2"):
+        write_submission(pred, csv, tmp_path / "sub")
+    assert not (tmp_path / "sub").exists()
