@@ -181,7 +181,7 @@ def evaluate_dsec_flow(pred_path: str | os.PathLike, gt: str | os.PathLike, out:
     scored where the result has its span (a flagged window with the zero flow it holds, as a submission would
     carry it; ``ok_only``: the ``ok`` windows only). Returns ``{"pred", "gt", "n_gt_windows", "n_scored",
     "missing", "pooled": {...}, "window_mean": {...}, "per_window": [...]}``; a :class:`DsecFlowError` where no GT
-    window has a result window."""
+    window has a result window, or where a scored window's flow is NaN/inf on a pixel with GT."""
     files, spans = find_flow_gt(gt)
     pred = read_result(pred_path, load_flow=False)
     _rectified_result(pred, pred_path)
@@ -205,6 +205,11 @@ def evaluate_dsec_flow(pred_path: str | os.PathLike, gt: str | os.PathLike, out:
             raise DsecFlowError(f"{pred_path}: window {k}'s flow is {flow.shape[1]} x {flow.shape[2]} (H x W), the GT "
                                 f"{files[i]} {gt_flow.shape[1]} x {gt_flow.shape[2]}")
         disp = flow * (float(pred.t1_s[k]) - float(pred.t0_s[k]))
+        bad = valid & ~np.all(np.isfinite(disp), axis=0)
+        if bad.any():  # (NaN made EPE and AE NaN, and 1PE-3PE counted the pixel as within every threshold)
+            y, x = np.argwhere(bad)[0]
+            raise DsecFlowError(f"{pred_path}: window {k}'s flow is NaN/inf at {int(bad.sum())} pixel(s) with GT in "
+                                f"{files[i]} (the first at x = {x}, y = {y}): no score can be given")
         s = flow_errors(disp, gt_flow, valid)
         record = {"gt_index": i, "gt_file": files[i].name, "k": int(k), "status": pred.status[k],
                   "n_valid": s["n"]}

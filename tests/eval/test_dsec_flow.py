@@ -193,3 +193,20 @@ def test_submission_refuses_a_repeated_file_index(tmp_path):
     with pytest.raises(DsecFlowError, match="seq.csv: line 4 repeats file_index 7 of line 2"):
         write_submission(pred, csv, tmp_path / "sub")
     assert not (tmp_path / "sub").exists()
+
+
+def test_evaluate_refuses_a_non_finite_flow_on_a_gt_pixel(tmp_path):
+    """A NaN in the result's flow where the GT has a pixel made EPE and AE NaN and 1PE-3PE count the pixel as within
+    every threshold; refused, naming the result, the window, the GT file and the pixel. One outside the GT's valid
+    pixels is not scored, so it is no matter."""
+    spans, gts, valids, preds, rates = _case(tmp_path, seed=6)
+    gt = _gt_folder(tmp_path, gts, valids, spans)
+    rates = [r.copy() for r in rates]
+    (y, x), (y2, x2) = np.argwhere(valids[1])[0], np.argwhere(~valids[2])[0]
+    rates[2][1, y2, x2] = np.nan
+    good = evaluate_dsec_flow(_result(tmp_path / "a.h5", spans, rates), gt)
+    assert all(math.isfinite(v) for v in good["pooled"].values())
+    rates[1][0, y, x] = np.nan
+    with pytest.raises(DsecFlowError, match=rf"b.h5: window 1's flow is NaN/inf at 1 pixel.*000002.png .*x = {x}, "
+                                            rf"y = {y}"):
+        evaluate_dsec_flow(_result(tmp_path / "b.h5", spans, rates), gt)
