@@ -302,6 +302,8 @@ def read_rectify_map(path: str | os.PathLike, sensor_size: tuple[int, int] | Non
     2): each raw pixel's rectified (x, y)), checked against ``sensor_size`` (H, W) where given. A
     :class:`DsecFormatError` naming the file and key where it is missing, of another shape, or not finite."""
     path = Path(path)
+    if path.exists() and not path.is_file():  # (a named pipe: h5py's open waits for a writer, for ever)
+        raise DsecFormatError(f"{path}: not a regular file")
     try:
         with h5py.File(path, "r") as f:
             ds = f.get("rectify_map")

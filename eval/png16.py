@@ -226,8 +226,12 @@ def decode_png(data: bytes, name: str = "PNG data") -> np.ndarray:
 def read_png(path: str | os.PathLike) -> np.ndarray:
     """The image of the PNG file ``path``: (H, W) for greyscale, (H, W, C) for greyscale + alpha (C = 2), RGB
     (3) and RGBA (4); uint8 for bit depth 8, uint16 (native byte order) for 16. :class:`PngError` (naming
-    the file) for a file that is not a PNG, is corrupt, or is of a kind not supported (module docstring)."""
-    return decode_png(Path(path).read_bytes(), name=str(path))
+    the file) for a file that is not a PNG, is corrupt, or is of a kind not supported (module docstring), and for a
+    path that is not a regular file (a folder; a named pipe, whose read would wait for a writer for ever)."""
+    path = Path(path)
+    if path.exists() and not path.is_file():
+        raise PngError(f"{path}: not a regular file")
+    return decode_png(path.read_bytes(), name=str(path))
 
 
 # ---------------------------------------------------------------------------------------------- writing

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import pickle
 
 import h5py
@@ -216,3 +217,16 @@ def test_read_rectify_map(tmp_path):
         f["rectify_map"] = m[..., 0]
     with pytest.raises(DsecFormatError, match=r"must be \(H, W, 2\)"):
         dsec.read_rectify_map(path)
+
+
+@pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="named pipes")
+def test_read_rectify_map_names_a_named_pipe(tmp_path):
+    """``cmax solve --rectify-map PIPE``: h5py's open waited for a writer for ever (hence a process of its own here)."""
+    from tests._proc import run_python
+
+    pipe = tmp_path / "rectify_map.h5"
+    os.mkfifo(pipe)
+    code = (f"from cmax.dsec import read_rectify_map\ntry:\n    read_rectify_map({str(pipe)!r})\n"
+            "except ValueError as exc:\n    print(exc)")
+    done = run_python(code, "read_rectify_map on a named pipe")
+    assert done.returncode == 0 and done.stdout == f"{pipe}: not a regular file\n", done.stderr

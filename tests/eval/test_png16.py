@@ -2,6 +2,7 @@
 greyscale) files, hand-built bytes, and the refusals (each naming the file)."""
 
 import io
+import os
 import struct
 import zlib
 
@@ -9,6 +10,7 @@ import numpy as np
 import pytest
 
 from eval.png16 import PngError, decode_png, encode_png, read_png, write_png
+from tests._proc import run_python
 
 SIG = b"\x89PNG\r\n\x1a\n"
 COLOUR_TYPE = {1: 0, 2: 4, 3: 2, 4: 6}
@@ -415,3 +417,18 @@ def test_write_refusals(tmp_path, array, words):
 def test_bad_compress_level(level):
     with pytest.raises(PngError, match="compress_level"):
         encode_png(np.zeros((2, 2), np.uint8), compress_level=level)
+
+
+@pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="named pipes")
+def test_a_named_pipe_or_a_folder_is_named_not_read(tmp_path):
+    """A named pipe among a GT folder's PNGs was opened and waited on for a writer for ever (hence a process of its
+    own here); it and a folder are named as not regular files."""
+    pipe = tmp_path / "000000.png"
+    os.mkfifo(pipe)
+    code = (f"from eval.png16 import read_png\ntry:\n    read_png({str(pipe)!r})\n"
+            "except ValueError as exc:\n    print(exc)")
+    done = run_python(code, "read_png on a named pipe")
+    assert done.returncode == 0 and done.stdout == f"{pipe}: not a regular file\n", done.stderr
+    (tmp_path / "d.png").mkdir()
+    with pytest.raises(PngError, match="d.png: not a regular file"):
+        read_png(tmp_path / "d.png")
