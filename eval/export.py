@@ -200,6 +200,30 @@ def export_rectify_map(map_x, map_y, out_path) -> Path:
     return out
 
 
+def _flow_gt_times(gt, gt_path, sensor_size) -> np.ndarray:
+    """The ``flow_dist_ts`` of the open GT file ``gt``, checked to be a flow GT for the events' ``sensor_size``."""
+    if not gt.has("flow_dist"):
+        raise ExportError(f"{gt_path}: no davis/left/flow_dist to write as DSEC's flow GT")
+    ts = gt.flow_dist_ts
+    if tuple(gt.sensor_size) != tuple(sensor_size):
+        raise ExportError(f"{gt_path}: its flow is {gt.sensor_size[0]} x {gt.sensor_size[1]} (H x W), the events' "
+                          f"sensor {sensor_size[0]} x {sensor_size[1]}")
+    if ts.shape[0] < 2:
+        raise ExportError(f"{gt_path}: {ts.shape[0]} flow frame(s): a flow needs the next frame's time")
+    return ts
+
+
+def _check_flow_gt(gt_path, sensor_size) -> None:
+    """:func:`_flow_gt_times`'s checks of the GT file ``gt_path``, its own errors (missing, not HDF5) as ExportError."""
+    from eval.mvsec_gt import MvsecGT, MvsecGTError
+
+    try:
+        with MvsecGT(gt_path) as gt:
+            _flow_gt_times(gt, gt_path, sensor_size)
+    except MvsecGTError as exc:
+        raise ExportError(f"--gt: {exc}") from exc
+
+
 def export_dsec_flow_gt(gt_path, out_dir, sensor_size) -> list[Path]:
     """The GT file's ``flow_dist`` as DSEC's optical-flow GT in ``out_dir`` (``forward/NNNNNN.png`` and
     ``forward_timestamps.txt``: module docstring); each file atomic, the timestamps last."""
@@ -208,14 +232,7 @@ def export_dsec_flow_gt(gt_path, out_dir, sensor_size) -> list[Path]:
 
     out = Path(out_dir)
     with MvsecGT(gt_path) as gt:
-        if not gt.has("flow_dist"):
-            raise ExportError(f"{gt_path}: no davis/left/flow_dist to write as DSEC's flow GT")
-        ts = gt.flow_dist_ts
-        if tuple(gt.sensor_size) != tuple(sensor_size):
-            raise ExportError(f"{gt_path}: its flow is {gt.sensor_size[0]} x {gt.sensor_size[1]} (H x W), the events' "
-                              f"sensor {sensor_size[0]} x {sensor_size[1]}")
-        if ts.shape[0] < 2:
-            raise ExportError(f"{gt_path}: {ts.shape[0]} flow frame(s): a flow needs the next frame's time")
+        ts = _flow_gt_times(gt, gt_path, sensor_size)
         (out / "forward").mkdir(parents=True, exist_ok=True)
         written, lines = [], ["# from_timestamp_us, to_timestamp_us"]
         for i in range(ts.shape[0] - 1):  # (the last flow ends at a time the file does not hold)
@@ -252,6 +269,8 @@ def convert(data_path, fmt: str, out, gt_path=None, calib=None, camera: str = "l
             raise ExportError(f"--gt: the calibration's rectification moves raw pixels by up to {maps[2]:.2f} px: the "
                               "GT file's flow_dist (raw grid) is not DSEC's flow GT (rectified image); it is written "
                               "only for cameras without distortion (the simulator's pinhole)")
+        if gt_path is not None:
+            _check_flow_gt(gt_path, size)
     written = [export_dsec(data_path, events, camera)]
     if maps is not None:
         written.append(export_rectify_map(maps[0], maps[1], events.parent / "rectify_map.h5"))

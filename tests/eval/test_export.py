@@ -125,3 +125,28 @@ def test_a_fisheye_has_no_calib_txt(sim, tmp_path, capsys):
     err = capsys.readouterr().err
     assert rc == 2 and "cam0 (equidistant distortion, its rectification moving pixels by up to" in err, err
     assert "has no calib.txt form" in err and not (tmp_path / "ecd").exists()  # (nothing written)
+
+
+def test_dsec_flow_gt_checked_before_anything_is_written(sim, tmp_path, capsys):
+    """A GT file without flow_dist, or of another sensor size, or missing: refused with nothing written (events.h5
+    and rectify_map.h5 were written first, and a missing file was a traceback)."""
+    import shutil
+
+    no_flow = tmp_path / "no_flow_gt.hdf5"
+    shutil.copy(sim["gt"], no_flow)
+    with h5py.File(no_flow, "a") as f:
+        del f["davis/left/flow_dist"], f["davis/left/flow_dist_ts"]
+    other = tmp_path / "other_gt.hdf5"
+    shutil.copy(sim["gt"], other)
+    with h5py.File(other, "a") as f:
+        flow = f["davis/left/flow_dist"][()]
+        del f["davis/left/flow_dist"], f["davis/left/depth_image_rect"], f["davis/left/depth_image_rect_ts"]
+        f["davis/left/flow_dist"] = flow[:, :, :-1, :]
+    for gt, message in ((no_flow, "no davis/left/flow_dist"), (other, "its flow is"),
+                        (tmp_path / "missing_gt.hdf5", "ground-truth file not found")):
+        out = tmp_path / gt.stem / "events.h5"
+        rc = main(["convert", str(sim["data"]), "--to", "dsec", "--out", str(out), "--gt", str(gt), "--calib",
+                   str(sim["calib_dir"])])
+        err = capsys.readouterr().err
+        assert rc == 2 and message in err and gt.name in err, err
+        assert not out.parent.exists()
