@@ -236,8 +236,8 @@ def write_submission(pred_path: str | os.PathLike, windows: str | os.PathLike, o
     """A test sequence's submission folder ``out_dir``: for each line of ``windows`` (its ``<sequence>.csv``,
     ``from_timestamp_us, to_timestamp_us, file_index``) the result's window of that span, its displacement written
     as ``<file_index:06d>.png`` (module docstring). A :class:`DsecFlowError`, before anything is written, where the
-    file has no file_index column or repeats one, or the result lacks a window. Returns ``{"written", "flagged",
-    "out"}``."""
+    file has no file_index column or repeats one, the result lacks a window, or ``out_dir`` holds PNGs the file
+    does not name. Returns ``{"written", "flagged", "out"}``."""
     try:
         spans = read_window_spans(windows)
     except DsecFormatError as exc:
@@ -262,6 +262,12 @@ def write_submission(pred_path: str | os.PathLike, windows: str | os.PathLike, o
                             f"(the first, line {spans.lines[j]}: {int(spans.from_us[j])} to {int(spans.to_us[j])} us): "
                             f"solve with --windows {windows}")
     out = Path(out_dir)
+    targets = {f"{int(i):06d}.png" for i in spans.file_index}
+    foreign = sorted(p.name for p in out.glob("*.png") if p.name not in targets) if out.is_dir() else []
+    if foreign:  # (another sequence's, or another csv's: the folder would not be this csv's submission)
+        raise DsecFlowError(f"{out}: holds {len(foreign)} PNG(s) that {windows} does not name (the first "
+                            f"{foreign[0]}): a sequence's submission folder holds its PNGs only; choose another "
+                            "folder or remove them")
     out.mkdir(parents=True, exist_ok=True)
     written, flagged = [], 0
     for j, k in enumerate(ks):

@@ -210,3 +210,22 @@ def test_evaluate_refuses_a_non_finite_flow_on_a_gt_pixel(tmp_path):
     with pytest.raises(DsecFlowError, match=rf"b.h5: window 1's flow is NaN/inf at 1 pixel.*000002.png .*x = {x}, "
                                             rf"y = {y}"):
         evaluate_dsec_flow(_result(tmp_path / "b.h5", spans, rates), gt)
+
+
+def test_submission_refuses_a_folder_holding_other_pngs(tmp_path):
+    """A folder already holding PNGs the csv does not name (another sequence's submission) was written into, the
+    two mixed without a word: refused before anything is written. Its own PNGs (a run again) are replaced."""
+    spans, gts, valids, preds, rates = _case(tmp_path, seed=7)
+    pred = _result(tmp_path / "r.h5", spans, rates)
+    csv = tmp_path / "seq.csv"
+    csv.write_text("".join(f"{a}, {b}, {2 * i}\n" for i, (a, b) in enumerate(spans)))
+    sub = tmp_path / "sub"
+    sub.mkdir()
+    (sub / "000001.png").write_bytes(b"another sequence's")
+    with pytest.raises(DsecFlowError, match="sub: holds 1 PNG.*seq.csv does not name .*000001.png"):
+        write_submission(pred, csv, sub)
+    assert sorted(p.name for p in sub.iterdir()) == ["000001.png"]
+    (sub / "000001.png").unlink()
+    (sub / "000002.png").write_bytes(b"an earlier run's")
+    assert len(write_submission(pred, csv, sub)["written"]) == 4
+    np.testing.assert_allclose(read_flow_png(sub / "000002.png")[0], preds[1], rtol=0, atol=0.5 / 128 + 1e-4)
