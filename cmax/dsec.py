@@ -261,8 +261,8 @@ def read_window_spans(path: str | os.PathLike) -> WindowSpans:
     """The windows of a DSEC timestamp file (module docstring): lines ``from_us, to_us`` or ``from_us, to_us,
     file_index`` (whole numbers; commas or whitespace; ``#`` starts a comment, as the files' header line). A
     :class:`DsecFormatError` naming the file and line where a line holds another count of values or values that
-    are not whole numbers, a window does not end after it starts, the lines mix the two layouts, or there is no
-    window."""
+    are not whole numbers (or beyond 64 bits, or a negative file_index), a window does not end after it starts,
+    the lines mix the two layouts, or there is no window."""
     path = Path(path)
     if path.exists() and not path.is_file():  # (a named pipe: reading it waits for a writer, for ever)
         raise DsecFormatError(f"{path}: not a regular file")
@@ -284,6 +284,11 @@ def read_window_spans(path: str | os.PathLike) -> WindowSpans:
         except ValueError:
             raise DsecFormatError(f"{path}: line {number}: not whole numbers (microseconds): "
                                   f"{line.strip()[:80]!r}") from None
+        if not all(-2**63 <= v < 2**63 for v in values):  # (np.int64's range: beyond it, a bare OverflowError)
+            raise DsecFormatError(f"{path}: line {number}: a value beyond 64-bit integers: {line.strip()[:80]!r}")
+        if len(values) == 3 and values[2] < 0:
+            raise DsecFormatError(f"{path}: line {number}: file_index {values[2]} is negative (it names the PNG, "
+                                  f"<file_index:06d>.png)")
         if values[1] <= values[0]:
             raise DsecFormatError(f"{path}: line {number}: the window ends at {values[1]} us, not after its start "
                                   f"{values[0]} us")

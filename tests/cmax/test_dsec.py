@@ -184,6 +184,8 @@ def test_read_window_spans_both_layouts(tmp_path):
     ("1.5, 2\n", "line 1: not whole numbers"),
     ("5, 5\n", "line 1: the window ends at 5 us, not after its start 5 us"),
     ("# header only\n", "no window"),
+    ("1, 99999999999999999999\n", "line 1: a value beyond 64-bit integers"),
+    ("1, 2, 7\n3, 4, -1\n", "line 2: file_index -1 is negative"),
 ])
 def test_read_window_spans_refuses(tmp_path, text, message):
     path = tmp_path / "w.txt"
