@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import os
 import struct
+import sys
 import zlib
 from pathlib import Path
 
@@ -164,7 +165,9 @@ def _inflate(compressed: bytes, expected: int, name: str, what: str) -> bytes:
     says how that number comes about); at most ``expected + 1`` bytes are ever produced."""
     d = zlib.decompressobj()
     try:
-        out = d.decompress(compressed, expected + 1)
+        # (an IHDR of a size beyond memory asks for more than zlib's max_length can say: the stream, at most about
+        # 1032 times the data, gives what it gives and is refused below)
+        out = d.decompress(compressed, min(expected + 1, sys.maxsize))
     except zlib.error as exc:
         raise PngError(f"{name}: corrupt PNG: the IDAT data cannot be decompressed ({exc})") from None
     if len(out) > expected or d.unconsumed_tail:

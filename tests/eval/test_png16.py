@@ -432,3 +432,13 @@ def test_a_named_pipe_or_a_folder_is_named_not_read(tmp_path):
     (tmp_path / "d.png").mkdir()
     with pytest.raises(PngError, match="d.png: not a regular file"):
         read_png(tmp_path / "d.png")
+
+
+def test_a_header_claiming_an_image_beyond_memory_is_a_png_error():
+    """2**31 - 1 x 2**31 - 1 RGBA at 16 bits: zlib's max_length of H * (1 + W * 8) + 1 bytes overflowed (a bare
+    OverflowError); now the short stream is refused as such."""
+    ihdr = struct.pack(">IIBBBBB", 2**31 - 1, 2**31 - 1, 16, 6, 0, 0, 0)
+    body = zlib.compress(b"\x00" * 10)
+    data = b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", body) + chunk(b"IEND", b"")
+    with pytest.raises(PngError, match="big.png: corrupt PNG: the IDAT data decompress to 10 bytes, not the"):
+        decode_png(data, "big.png")
