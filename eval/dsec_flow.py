@@ -175,13 +175,16 @@ def _rectified_result(pred, pred_path) -> None:
 
 
 def evaluate_dsec_flow(pred_path: str | os.PathLike, gt: str | os.PathLike, out: str | os.PathLike | None = None,
-                       ok_only: bool = False) -> dict:
+                       ok_only: bool = False, figures_dir: str | os.PathLike | None = None,
+                       figure_count: int = 6) -> dict:
     """EPE, 1PE-3PE and AE (module docstring) of the result file ``pred_path`` on the DSEC GT ``gt`` (a sequence's
     ``flow`` folder: :func:`find_flow_gt`); written as JSON to ``out`` (atomically) when given. Every GT window is
     scored where the result has its span (a flagged window with the zero flow it holds, as a submission would
     carry it; ``ok_only``: the ``ok`` windows only). Returns ``{"pred", "gt", "n_gt_windows", "n_scored",
     "missing", "pooled": {...}, "window_mean": {...}, "per_window": [...]}``; a :class:`DsecFlowError` where no GT
-    window has a result window, or where a scored window's flow is NaN/inf on a pixel with GT."""
+    window has a result window, or where a scored window's flow is NaN/inf on a pixel with GT. ``figures_dir``: also
+    draw ``figure_count`` scored windows spread over the sequence there (:func:`eval.figures.save_flow_error_figure`,
+    ``window_KKKKK.png``; listed as ``"figures"``)."""
     files, spans = find_flow_gt(gt)
     pred = read_result(pred_path, load_flow=False)
     _rectified_result(pred, pred_path)
@@ -196,9 +199,15 @@ def evaluate_dsec_flow(pred_path: str | os.PathLike, gt: str | os.PathLike, out:
                f"spans ({int(spans.from_us[0])} to {int(spans.to_us[0])} us ...): solve with --windows "
                f"{spans.path}")
         raise DsecFlowError(f"{pred_path}: no window to score on {spans.path}: {why}")
+    if isinstance(figure_count, bool) or not isinstance(figure_count, (int, np.integer)) or figure_count < 0:
+        raise DsecFlowError(f"figure_count must be an integer >= 0, got {figure_count!r}")
+    drawn = set()
+    if figures_dir is not None and figure_count:
+        drawn = {int(j) for j in np.unique(np.linspace(0, len(pairs) - 1, min(figure_count, len(pairs))).round())}
+        Path(figures_dir).mkdir(parents=True, exist_ok=True)
     total = {"n": 0, "epe_sum": 0.0, "ae_sum_deg": 0.0, **{f"over_{c}": 0 for c in _THRESHOLDS_PX}}
-    per_window, means = [], []
-    for i, k in pairs:
+    per_window, means, figures_written = [], [], []
+    for j, (i, k) in enumerate(pairs):
         gt_flow, valid = read_flow_png(files[i])
         flow = np.asarray(read_window_flow(pred_path, k), dtype=np.float64)
         if flow.shape != gt_flow.shape:
@@ -220,6 +229,15 @@ def evaluate_dsec_flow(pred_path: str | os.PathLike, gt: str | os.PathLike, out:
             for key in total:
                 total[key] += s[key]
         per_window.append(record)
+        if j in drawn:
+            from .figures import save_flow_error_figure
+
+            name = Path(figures_dir) / f"window_{k:05d}.png"
+            epe = f"EPE {record['epe_px']:.3f} px" if s["n"] else "no valid GT pixel"
+            save_flow_error_figure(name, gt_flow, disp, valid, title=f"window {k} ({pred.status[k]}), GT "
+                                   f"{files[i].name}, {1e3 * (float(pred.t1_s[k]) - float(pred.t0_s[k])):.1f} ms: "
+                                   f"{epe}")
+            figures_written.append(str(name))
     result = {"pred": str(pred_path), "gt": str(gt), "protocol": "dsec_forward", "n_gt_windows": len(spans),
               "n_scored": len(means), "missing": [files[i].name for i in missing], "ok_only": bool(ok_only)}
     if not means:
@@ -227,6 +245,8 @@ def evaluate_dsec_flow(pred_path: str | os.PathLike, gt: str | os.PathLike, out:
     result["pooled"] = _figures(total)
     result["window_mean"] = {key: float(np.mean([m[key] for m in means])) for key in means[0]}
     result["per_window"] = per_window
+    if figures_written:
+        result["figures"] = figures_written
     if out is not None:
         write_text_atomic(out, json.dumps(result, indent=2) + "\n")
     return result

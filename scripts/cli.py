@@ -1910,6 +1910,9 @@ def _add_evaluate_dsec_flow(p: argparse.ArgumentParser) -> None:
                    help="score only the result's ok windows (default: every GT window the result has, a flagged "
                         "one with the zero flow it holds, as a submission carries it)")
     p.add_argument("--out", default=None, metavar="SCORES.json", help="also write the scores (per window too) as JSON")
+    p.add_argument("--figures", default=None, metavar="DIR",
+                   help="also draw windows spread over the sequence in DIR (GT, prediction, endpoint error)")
+    p.add_argument("--figure-count", type=int, default=6, metavar="N", help="windows drawn with --figures (default 6)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
 
 
@@ -1917,9 +1920,13 @@ def _run_evaluate_dsec_flow(args) -> int:
     from eval.dsec_flow import DsecFlowError, evaluate_dsec_flow
 
     _out_file(args.out, example="scores.json")
+    _out_folder(args.figures, "--figures")
+    if args.figure_count < 0:
+        raise CliError(f"--figure-count must be >= 0, got {args.figure_count}")
     _refuse_existing([args.out] if args.out else [], args.overwrite, "evaluate-dsec-flow")
     try:
-        m = evaluate_dsec_flow(args.pred, args.gt, args.out, ok_only=args.ok_only)
+        m = evaluate_dsec_flow(args.pred, args.gt, args.out, ok_only=args.ok_only, figures_dir=args.figures,
+                               figure_count=args.figure_count)
     except DsecFlowError as exc:
         raise CliError(str(exc)) from exc
     print(f"cmax evaluate-dsec-flow: {args.pred} on {args.gt}: {m['n_scored']} of {m['n_gt_windows']} GT windows "
@@ -1929,6 +1936,8 @@ def _run_evaluate_dsec_flow(args) -> int:
         f = m[name]
         print(f"  {name:<11}  EPE {f['epe_px']:.3f} px  1PE {f['1pe_percent']:.2f} %  2PE {f['2pe_percent']:.2f} %  "
               f"3PE {f['3pe_percent']:.2f} %  AE {f['ae_deg']:.3f} deg")
+    if m.get("figures"):
+        print(f"  {len(m['figures'])} figures -> {args.figures}")
     return 0
 
 

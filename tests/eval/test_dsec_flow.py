@@ -4,6 +4,7 @@ the submission folder."""
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -139,6 +140,18 @@ def test_evaluate_against_the_naive_figures(tmp_path):
     assert m["window_mean"]["1pe_percent"] == pytest.approx(np.mean([p[2] for p in per]), rel=1e-9)
     assert [r["k"] for r in m["per_window"]] == [1, 2, 0]
     assert (tmp_path / "m.json").is_file()
+
+
+def test_evaluate_draws_windows_spread_over_the_sequence(tmp_path):
+    spans, gts, valids, preds, rates = _case(tmp_path, seed=5)
+    gt = _gt_folder(tmp_path, gts, valids, spans)
+    pred = _result(tmp_path / "r.h5", spans, rates)
+    m = evaluate_dsec_flow(pred, gt, figures_dir=tmp_path / "figs", figure_count=2)
+    assert [Path(f).name for f in m["figures"]] == ["window_00000.png", "window_00003.png"]
+    assert all(read_png(f).shape[2] in (3, 4) for f in m["figures"])
+    assert "figures" not in evaluate_dsec_flow(pred, gt, figures_dir=tmp_path / "none", figure_count=0)
+    with pytest.raises(DsecFlowError, match="figure_count must be an integer >= 0"):
+        evaluate_dsec_flow(pred, gt, figures_dir=tmp_path / "figs", figure_count=-1)
 
 
 def test_evaluate_flagged_windows_and_refusals(tmp_path):
