@@ -41,7 +41,7 @@ from ._checks import is_count, is_number
 from .train import model_from_checkpoint, read_checkpoint
 from .volume import event_volume
 
-__all__ = ["predict"]
+__all__ = ["predict", "predict_events"]
 
 _REGIONS = ("crop", "full")
 
@@ -54,12 +54,16 @@ def _input_range(n: int, centre: int, count: int) -> tuple[int, int]:
     return i0, i0 + count
 
 
-def window_input(data: MvsecData, t0_s: float, t1_s: float, count: int):
+def window_input(data, t0_s: float, t1_s: float, count: int, centre: int | None = None):
     """The network input of the frame window ``[t0_s, t1_s)``: ``(status, events, (i0, i1))``, the ``count``
     events centred on the window (fewer at the ends of the file). ``status`` is ``"ok"``,
     ``"too_few_events"`` (fewer than 2; ``events`` is None) or ``"zero_duration"`` (the events or the
-    window span no time)."""
-    i0, i1 = _input_range(data.num_events, data.search_time(0.5 * (t0_s + t1_s)), count)
+    window span no time). ``data``: an event source (``num_events``, ``events(i0, i1)``); ``centre``: the index of
+    the first event at or after the window's mid time, where the source cannot search its times itself
+    (``MvsecData.search_time``)."""
+    if centre is None:
+        centre = data.search_time(0.5 * (t0_s + t1_s))
+    i0, i1 = _input_range(data.num_events, int(centre), count)
     if i1 - i0 < 2:
         return "too_few_events", None, (i0, i1)
     ev = data.events(i0, i1)
@@ -146,17 +150,8 @@ def predict(checkpoint: str | os.PathLike, data_file: str | os.PathLike, dt: int
     count = input_count(cfg, num_events)
     data = MvsecData(data_file, camera).open()
     try:
-        big_h, big_w = data.sensor_size
-        if region == "crop":
-            ch, cw = int(cfg["crop"][0]), int(cfg["crop"][1])
-            if ch > big_h or cw > big_w:
-                raise ValueError(f"the checkpoint's crop {ch} x {cw} (H x W) is larger than the sensor of "
-                                 f"{data_file}, {big_h} x {big_w}; use region='full' (--full-sensor)")
-            y0, x0 = (big_h - ch) // 2, (big_w - cw) // 2
-            in_h, in_w = ch, cw
-        else:
-            ch, cw, y0, x0 = big_h, big_w, 0, 0
-            in_h, in_w = -(-big_h // 16) * 16, -(-big_w // 16) * 16
+        r = _region(cfg, region, data.sensor_size, data_file)
+        big_h, big_w, x0, y0, ch, cw, in_h, in_w = r.big_h, r.big_w, r.x0, r.y0, r.ch, r.cw, r.in_h, r.in_w
         windows = data.frame_windows(dt, step=frame_step)
         attrs = {"method": "learned_flow", "source_file": str(data_file.resolve()), "camera": camera,
                  "input_format": "mvsec", "windowing": "frames", "dt_frames": dt, "frame_step": int(frame_step),
@@ -167,29 +162,109 @@ def predict(checkpoint: str | os.PathLike, data_file: str | os.PathLike, dt: int
                  "network_input_size": [in_h, in_w],
                  "unit_conversion": "px/s = (u, v) * (B - 1) / (t_N - t_0), (u, v) in px per bin"}
 
-        def record_of(k: int, window) -> WindowRecord:
-            t0, t1, e0, e1 = window.t0_s, window.t1_s, window.e0, window.e1
-            start = time.perf_counter()
-            flow = np.zeros((2, big_h, big_w), dtype=np.float32)
-            status, ev, (i0, i1) = window_input(data, t0, t1, count)
-            extras = {"input_t0_s": np.nan, "input_t1_s": np.nan, "input_num_events": i1 - i0}
-            if ev is not None:
-                tn0, tn1 = float(ev.t[0]), float(ev.t[-1])
-                extras["input_t0_s"], extras["input_t1_s"] = tn0, tn1
-                if status == "ok":
-                    xs = ev.x.astype(np.float32) - np.float32(x0)
-                    ys = ev.y.astype(np.float32) - np.float32(y0)
-                    keep = (xs >= 0) & (xs <= cw - 1) & (ys >= 0) & (ys <= ch - 1)
-                    vol = event_volume(torch.from_numpy(xs[keep]), torch.from_numpy(ys[keep]),
-                                       torch.from_numpy(ev.t[keep].copy()), torch.from_numpy(ev.p[keep].copy()),
-                                       bins, in_h, in_w, t0_s=tn0, t1_s=tn1)
-                    with torch.no_grad():
-                        uv = model(vol.unsqueeze(0).to(device))[-1][0, :, :ch, :cw].double().cpu().numpy()
-                    flow[:, y0:y0 + ch, x0:x0 + cw] = uv * (bins - 1) / (tn1 - tn0)
-            return network_record(t0, t1, e0, e1, flow, status, start, extras)
-
-        specs = {"input_t0_s": ((), np.float64), "input_t1_s": ((), np.float64), "input_num_events": ((), np.int64)}
-        write_network_result(record_of, windows, out, (big_h, big_w), attrs, specs, resume, progress)
+        write_network_result(_flow_records(model, data, count, r, bins, device), windows, out, (big_h, big_w), attrs,
+                             _SPECS, resume, progress)
     finally:
         data.close()
     return out
+
+
+_SPECS = {"input_t0_s": ((), np.float64), "input_t1_s": ((), np.float64), "input_num_events": ((), np.int64)}
+
+
+class _Region:
+    """Where the network runs: the sensor (H, W), the input crop's corner (x0, y0) and size (ch, cw), the network
+    input's padded size (in_h, in_w)."""
+
+    def __init__(self, big_h, big_w, x0, y0, ch, cw, in_h, in_w) -> None:
+        self.big_h, self.big_w, self.x0, self.y0, self.ch, self.cw, self.in_h, self.in_w = (
+            big_h, big_w, x0, y0, ch, cw, in_h, in_w)
+
+
+def _region(cfg: dict, region: str, size, data_file) -> _Region:
+    big_h, big_w = (int(v) for v in size)
+    if region == "crop":
+        ch, cw = int(cfg["crop"][0]), int(cfg["crop"][1])
+        if ch > big_h or cw > big_w:
+            raise ValueError(f"the checkpoint's crop {ch} x {cw} (H x W) is larger than the sensor of "
+                             f"{data_file}, {big_h} x {big_w}; use region='full' (--full-sensor)")
+        return _Region(big_h, big_w, (big_w - cw) // 2, (big_h - ch) // 2, ch, cw, ch, cw)
+    return _Region(big_h, big_w, 0, 0, big_h, big_w, -(-big_h // 16) * 16, -(-big_w // 16) * 16)
+
+
+def _flow_records(model, data, count: int, r: _Region, bins: int, device, centres=None, transform=None):
+    """``record_of(k, window)`` for :func:`write_network_result`: the network's flow on the ``count`` events
+    centred on each window (``centres[k]``: the index :func:`window_input` centres on, where ``data`` cannot search
+    its times), each input passed through ``transform`` first where given (a rectification)."""
+
+    def record_of(k: int, window) -> WindowRecord:
+        t0, t1, e0, e1 = window.t0_s, window.t1_s, window.e0, window.e1
+        start = time.perf_counter()
+        flow = np.zeros((2, r.big_h, r.big_w), dtype=np.float32)
+        status, ev, (i0, i1) = (window_input(data, t0, t1, count) if centres is None
+                                else window_input(data, t0, t1, count, centres[k]))
+        extras = {"input_t0_s": np.nan, "input_t1_s": np.nan, "input_num_events": i1 - i0}
+        if ev is not None and transform is not None:
+            ev = transform(ev)
+            if len(ev) < 2:
+                ev, status = None, "too_few_events"
+        if ev is not None:
+            tn0, tn1 = float(ev.t[0]), float(ev.t[-1])
+            extras["input_t0_s"], extras["input_t1_s"] = tn0, tn1
+            if status == "ok" and not tn1 > tn0:
+                status = "zero_duration"
+            if status == "ok":
+                xs = ev.x.astype(np.float32) - np.float32(r.x0)
+                ys = ev.y.astype(np.float32) - np.float32(r.y0)
+                keep = (xs >= 0) & (xs <= r.cw - 1) & (ys >= 0) & (ys <= r.ch - 1)
+                vol = event_volume(torch.from_numpy(xs[keep]), torch.from_numpy(ys[keep]),
+                                   torch.from_numpy(ev.t[keep].copy()), torch.from_numpy(ev.p[keep].copy()),
+                                   bins, r.in_h, r.in_w, t0_s=tn0, t1_s=tn1)
+                with torch.no_grad():
+                    uv = model(vol.unsqueeze(0).to(device))[-1][0, :, :r.ch, :r.cw].double().cpu().numpy()
+                flow[:, r.y0:r.y0 + r.ch, r.x0:r.x0 + r.cw] = uv * (bins - 1) / (tn1 - tn0)
+        return network_record(t0, t1, e0, e1, flow, status, start, extras)
+
+    return record_of
+
+
+def predict_events(checkpoint: str | os.PathLike, source, windows, out: str | os.PathLike, *, source_attrs: dict,
+                   num_events: int | None = None, region: str = "crop", rectify=None, rectify_attrs=None,
+                   device: str = "cpu", progress: bool = True, resume: bool = False) -> Path:
+    """The flow network on the given windows of an event file (``cmax predict --data EVENTS --windows ...``: a DSEC
+    ``events.h5``, an ``.npz`` or a text file), as :func:`predict` on an MVSEC file's frame windows.
+
+    Args:
+        source: the event source (``num_events``, ``events(i0, i1)``, ``sensor_size``; ``windows_at`` or loaded
+            events to find each window's centre). windows: its windows (``(t0_s, t1_s, e0, e1)``).
+        source_attrs: the input's result attributes (``source_file``, ``input_format``, ``windowing``, ...).
+        rectify: raw events -> rectified events on an image of the sensor's size (DSEC's ``rectify_map.h5``:
+            ``cmax predict --rectify-map``), the flow then on the rectified grid; ``rectify_attrs`` say so.
+        num_events, region, device, progress, resume: as :func:`predict`.
+    """
+    from cmax.driver import as_windows
+
+    if region not in _REGIONS:
+        raise ValueError(f"region must be one of {_REGIONS}, got {region!r}")
+    out = Path(out)
+    ckpt, ckpt_sha256 = read_checkpoint(checkpoint)
+    model = model_from_checkpoint(ckpt, checkpoint).to(device).eval()
+    cfg = ckpt["config"]
+    bins = int(ckpt["arch"]["num_bins"])
+    count = input_count(cfg, num_events)
+    ws = as_windows(windows)
+    r = _region(cfg, region, source.sensor_size, source_attrs.get("source_file"))
+    mids = [0.5 * (w.t0_s + w.t1_s) for w in ws]
+    if hasattr(source, "windows_at"):  # (a lazy file: one pass over its times for every centre)
+        centres = [c[2] for c in source.windows_at([(m, m) for m in mids])]
+    else:
+        t = source.events(0, source.num_events).t
+        centres = [int(i) for i in np.searchsorted(t, mids, side="left")]
+    attrs = {"method": "learned_flow", **source_attrs, **(rectify_attrs or {}),
+             "checkpoint": str(Path(checkpoint).resolve()), "checkpoint_step": int(ckpt["step"]),
+             "checkpoint_sha256": ckpt_sha256, "network": dict(ckpt["arch"]), "input_num_events": count,
+             "region": region, "flow_region": [r.x0, r.y0, r.cw, r.ch],
+             "flow_outside_region": "zero" if region == "crop" else "none", "network_input_size": [r.in_h, r.in_w],
+             "unit_conversion": "px/s = (u, v) * (B - 1) / (t_N - t_0), (u, v) in px per bin"}
+    record_of = _flow_records(model, source, count, r, bins, device, centres, rectify)
+    return write_network_result(record_of, ws, out, (r.big_h, r.big_w), attrs, _SPECS, resume, progress)

@@ -1631,8 +1631,20 @@ def _run_train(args) -> int:
 
 def _add_predict(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", required=True, metavar="C", help="checkpoint.pt of cmax train")
-    p.add_argument("--data", required=True, metavar="D", help="MVSEC-format *_data.hdf5")
-    p.add_argument("--dt", required=True, type=int, choices=(1, 4), help="window: grayscale frame i to i+dt")
+    p.add_argument("--data", required=True, metavar="D",
+                   help="MVSEC-format *_data.hdf5; or, for the flow network with --windows, an event file (a DSEC "
+                        "events.h5, an .npz, a .txt of 't x y p')")
+    p.add_argument("--dt", type=int, choices=(1, 4), default=None,
+                   help="MVSEC: window from grayscale frame i to i+dt (required there)")
+    p.add_argument("--windows", default=None, metavar="TIMESTAMPS",
+                   help="an event file's windows, lines 'from_us, to_us[, file_index]' (DSEC's forward_timestamps.txt "
+                        "or a test sequence's .csv), as cmax solve --windows")
+    p.add_argument("--rectify-map", default=None, metavar="RECTIFY_MAP.h5",
+                   help="with --windows: rectify the events by DSEC's rectify_map.h5 first; the flow is on the "
+                        "rectified image, where DSEC's GT is")
+    p.add_argument("--sensor-size", type=int, nargs=2, default=None, metavar=("H", "W"),
+                   help="an event file's sensor (default: DSEC's 480 x 640, an .npz's or .txt's own, else its "
+                        "largest coordinates)")
     p.add_argument("--out", required=True, metavar="RESULT.h5", help="result file to write")
     p.add_argument("--num-events", type=int, default=None, metavar="N",
                    help="events per network input (default: the checkpoint's training N; the paper: 15000 "
@@ -1662,6 +1674,47 @@ def _add_predict(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help=_NO_PROGRESS_HELP)
 
 
+def _predict_event_file(args) -> int:
+    """``cmax predict`` on an event file's listed windows (:func:`learned.predict.predict_events`)."""
+    from learned.predict import predict_events
+    from learned.train import CheckpointError
+
+    for flag, value in (("--dt", args.dt), ("--calib", args.calib), ("--rectify", args.rectify)):
+        if value is not None:
+            raise CliError(f"{flag} applies to an MVSEC file; {args.data} is an event file (--windows)")
+    if args.model != "flow":
+        raise CliError("--model egodepth reads MVSEC files (both cameras); an event file takes the flow network")
+    if args.windows is None:
+        raise CliError(f"{args.data} is an event file: give its windows, --windows TIMESTAMPS (lines 'from_us, "
+                       "to_us[, file_index]')")
+    if args.frame_step != 1 or args.camera != "left":
+        raise CliError("--frame-step and --camera apply to an MVSEC file")
+    opened = argparse.Namespace(events=args.data, sensor_size=args.sensor_size, time_unit=None, window_events=None,
+                                window_ms=None, windows=args.windows, dt=None, camera=None, frame_step=None)
+    source, windows, input_attrs, note = _open_input(opened)
+    if note:
+        print(f"cmax: note: {note}", file=sys.stderr)
+    rectify, rectify_attrs = None, None
+    if args.rectify_map is not None:
+        from cmax.dsec import read_rectify_map
+        from eval.calibration import rectify_events
+
+        map_x, map_y = read_rectify_map(args.rectify_map, tuple(source.sensor_size))
+        rectify = partial(rectify_events, map_x=map_x, map_y=map_y)
+        rectify_attrs = {"rectify_map_file": str(Path(args.rectify_map).resolve()), "flow_grid": "rectified"}
+    attrs = {"source_file": str(Path(args.data).resolve()), **input_attrs}
+    try:
+        path = predict_events(args.checkpoint, source, windows, args.out, source_attrs=attrs,
+                              num_events=args.num_events, region="full" if args.full_sensor else "crop",
+                              rectify=rectify, rectify_attrs=rectify_attrs, resume=args.resume,
+                              progress=not args.no_progress)
+    except (CheckpointError, ValueError) as exc:
+        raise CliError(str(exc)) from exc
+    s = summarize(read_result(path, load_flow=False))
+    print(f"cmax predict: {s['windows']} windows (ok {s['ok']}, flagged {s['flagged']}) -> {path}")
+    return 0
+
+
 def _run_predict(args) -> int:
     from learned.predict import predict
     from learned.train import CheckpointError
@@ -1685,6 +1738,16 @@ def _run_predict(args) -> int:
     if not args.resume:
         _refuse_existing([args.out, parts_dir_for(args.out)], args.overwrite, "predict; --resume continues or keeps "
                          "a run of the same options")
+    data_path = Path(args.data)
+    if data_path.suffix.lower() not in _MVSEC_SUFFIXES or _is_dsec(data_path):
+        return _predict_event_file(args)
+    for flag, value in (("--windows", args.windows), ("--rectify-map", args.rectify_map),
+                        ("--sensor-size", args.sensor_size)):
+        if value is not None:
+            raise CliError(f"{flag} applies to an event file (a DSEC events.h5, an .npz, a .txt); {args.data} is an "
+                           "MVSEC file, split at its frames (--dt)")
+    if args.dt is None:
+        raise CliError(f"{args.data}: an MVSEC file's windows are its frames: give --dt 1|4")
     with MvsecData(args.data, args.camera) as data, warnings.catch_warnings():  # the predictors warn themselves
         warnings.simplefilter("ignore")
         _frame_windows(data, args.data, args.camera, args.dt)

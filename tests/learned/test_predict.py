@@ -254,3 +254,51 @@ def test_counts_of_the_predictors_are_checked_not_truncated(tmp_path):
             input_count({"num_events": 600}, bad)
     with pytest.raises(ValueError, match="num_events must be an integer >= 2, got 600.5"):
         input_count({"num_events": 600.5}, None)
+
+
+def test_an_event_file_with_listed_windows_predicts_as_the_mvsec_file(setup, tmp_path, capsys):
+    """``cmax predict --data EVENTS.npz --windows TIMESTAMPS``: on the same events as the MVSEC file and its frame
+    windows (to the microsecond), the same network inputs and flows; on DSEC's layout with its rectify map too,
+    scored by ``cmax evaluate-dsec-flow``."""
+    from scripts.cli import main
+
+    paths, ckpt_path = setup
+    whole = read_result(predict(ckpt_path, paths["data"], 1, tmp_path / "mvsec.h5", progress=False))
+    with MvsecData(paths["data"]) as data:
+        ev = data.events(0, data.num_events)
+        size = data.sensor_size
+    npz = tmp_path / "events.npz"
+    np.savez(npz, t=ev.t, x=ev.x, y=ev.y, p=ev.p, sensor_size=np.array(size))
+    stamps = tmp_path / "windows.txt"
+    stamps.write_text("".join(f"{round(a * 1e6)}, {round(b * 1e6)}\n" for a, b in zip(whole.t0_s, whole.t1_s,
+                                                                                      strict=True)))
+    out = tmp_path / "events.h5"
+    assert main(["predict", "--checkpoint", str(ckpt_path), "--data", str(npz), "--windows", str(stamps), "--out",
+                 str(out), "--no-progress"]) == 0, capsys.readouterr().err
+    r = read_result(out)
+    assert len(r) == len(whole) and r.attrs["windowing"] == "list" and r.attrs["input_format"] == "npz"
+    np.testing.assert_array_equal(r.extras["input_t0_s"], whole.extras["input_t0_s"])
+    np.testing.assert_array_equal(r.extras["input_num_events"], whole.extras["input_num_events"])
+    np.testing.assert_allclose(r.flow_px_per_s, whole.flow_px_per_s, rtol=1e-6, atol=1e-4)
+    assert r.attrs["flow_region"] == whole.attrs["flow_region"]
+    # DSEC's layout: the network on the rectified events, scored on the flow GT written beside them
+    d = tmp_path / "dsec"
+    assert main(["convert", str(paths["data"]), "--to", "dsec", "--out", str(d), "--gt", str(paths["gt"]),
+                 "--calib", str(paths["calib_dir"])]) == 0
+    rc = main(["predict", "--checkpoint", str(ckpt_path), "--data", str(d / "events.h5"), "--windows",
+               str(d / "flow" / "forward_timestamps.txt"), "--rectify-map", str(d / "rectify_map.h5"),
+               "--sensor-size", *map(str, size), "--full-sensor", "--out", str(tmp_path / "d.h5"), "--no-progress"])
+    assert rc == 0, capsys.readouterr().err
+    rd = read_result(tmp_path / "d.h5", load_flow=False)
+    assert rd.attrs["flow_grid"] == "rectified" and rd.attrs["input_format"] == "dsec"
+    assert main(["evaluate-dsec-flow", "--pred", str(tmp_path / "d.h5"), "--gt", str(d / "flow")]) == 0
+    assert f"{len(rd)} of {len(rd)} GT windows scored" in capsys.readouterr().out
+    # the options of the two inputs kept apart
+    for argv, message in (([str(npz), "--dt", "1", "--windows", str(stamps)], "--dt applies to an MVSEC file"),
+                          ([str(npz)], "give its windows, --windows TIMESTAMPS"),
+                          ([str(npz), "--windows", str(stamps), "--model", "egodepth"], "--model egodepth reads"),
+                          ([str(paths["data"]), "--windows", str(stamps)], "--windows applies to an event file"),
+                          ([str(paths["data"])], "give --dt 1|4")):
+        rc = main(["predict", "--checkpoint", str(ckpt_path), "--data", *argv, "--out", str(tmp_path / "x.h5"),
+                   "--no-progress"])
+        assert rc == 2 and message in capsys.readouterr().err, argv
