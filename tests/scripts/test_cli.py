@@ -136,7 +136,7 @@ def test_gyro_bias_help_names_its_forms_once(capsys, monkeypatch):
     from scripts.cli import build_parser
 
     out = _help(capsys, monkeypatch, "solve")
-    assert "[--gyro-bias WX WY WZ | auto | still T0 T1] " in out.split("\n\n")[0]
+    assert re.search(r"\[--gyro-bias WX WY WZ \| auto \| still T0 T1\]\s", out.split("\n\n")[0])  # (wrapped anywhere)
     assert "  --gyro-bias WX WY WZ | auto | still T0 T1\n" in out
     assert out.count("WX WY WZ | auto | still T0 T1") == 2
     for values in (["0.1", "0", "-0.2"], ["auto"], ["still", "0", "0.25"], ["0.1"]):  # (checked when run)
