@@ -46,6 +46,7 @@ import numpy as np
 from numba import njit
 
 from . import _numba_setup  # noqa: F401  (threading layer before any kernel compiles)
+from ._arrays import real_array
 from .events import _sensor_size
 from .events import _whole_size as _image_shape  # (an image size, or None: the caller's own error)
 
@@ -426,7 +427,10 @@ def _sample_kernel(image, xw, yw, channel, height, width):
 
 
 def _f64(a, name, n=None, finite=False):
-    arr = np.ascontiguousarray(a, dtype=np.float64)
+    # (np.ascontiguousarray(a, dtype=np.float64) took a complex array with only numpy's ComplexWarning, its
+    # imaginary part dropped, and bools as 0 / 1: a bool weight array, such as polarities p > 0, silently
+    # dropped the False events where a weight of -1 was meant; a count of events is a float or int here)
+    arr = np.ascontiguousarray(real_array(name, a))
     if arr.ndim != 1:
         raise ValueError(f"{name} must be 1-D, got shape {arr.shape}")
     if n is not None and arr.shape[0] != n:
@@ -439,7 +443,7 @@ def _f64(a, name, n=None, finite=False):
 
 def _channel_images(image, name: str) -> np.ndarray:
     """A (C, H, W) float64 contiguous copy of a (C, H, W) or (H, W) image with C, H, W >= 1."""
-    img = np.ascontiguousarray(image, dtype=np.float64)
+    img = np.ascontiguousarray(real_array(name, image))
     if img.ndim == 2:
         img = img[None]
     if img.ndim != 3 or min(img.shape) < 1:
@@ -480,9 +484,8 @@ def warp(x, y, tau, u, v, tau_ref: float):
     for name, a in (("y", y), ("tau", tau), ("u", u), ("v", v)):
         if np.shape(a) != (n,):
             raise ValueError(f"{name} must be 1-D with one entry per event ({n}, as x), got shape {np.shape(a)}")
-    dt = float(tau_ref) - np.asarray(tau, dtype=np.float64)
-    return (np.asarray(x, dtype=np.float64) + dt * np.asarray(u, dtype=np.float64),
-            np.asarray(y, dtype=np.float64) + dt * np.asarray(v, dtype=np.float64))
+    dt = float(tau_ref) - real_array("tau", tau)
+    return (real_array("x", x) + dt * real_array("u", u), real_array("y", y) + dt * real_array("v", v))
 
 
 def splat(xw, yw, shape: tuple[int, int], channel=None, weight=None, num_channels: int = 1) -> np.ndarray:
@@ -576,7 +579,7 @@ class TimestampLoss:
         if size is None:  # (a float such as 6.7 was truncated, a third entry ignored)
             raise ValueError(f"image shape must be positive: two whole numbers (height, width), got {shape!r}")
         self.height, self.width = size
-        self.tau_refs = np.ascontiguousarray(tau_refs, dtype=np.float64).ravel()
+        self.tau_refs = np.ascontiguousarray(real_array("tau_refs", tau_refs)).ravel()
         if self.tau_refs.size == 0:
             raise ValueError("at least one reference time is needed")
         if not np.all(np.isfinite(self.tau_refs)):

@@ -139,6 +139,35 @@ def test_splat_bad_input():
         splat_vjp([-np.inf], [1.0], np.ones((H, W)))
 
 
+def test_kernels_refuse_complex_and_bool_inputs_naming_the_argument():
+    """np.ascontiguousarray(a, dtype=np.float64) took a complex array with only a ComplexWarning (its imaginary
+    part dropped) and bools as 0 / 1 (a bool weight, such as p > 0, dropped the False events without a word)."""
+    pts, z = [1.0, 2.0], [1.0, 1.0]
+    with pytest.raises(ValueError, match=r"xw must hold real numbers, got complex128 .*imaginary"):
+        splat(np.array([1.0 + 1j, 2.0]), z, (H, W))
+    with pytest.raises(ValueError, match=r"yw must hold real numbers, got complex128"):
+        sample(np.ones((H, W)), pts, np.array(z, complex))
+    with pytest.raises(ValueError, match=r"weight must hold real numbers, got bool .*0 / 1"):
+        splat(pts, z, (H, W), weight=np.array([True, False]))
+    with pytest.raises(ValueError, match=r"weight must hold real numbers, got bool"):
+        splat_vjp(pts, z, np.ones((H, W)), weight=[True, False])
+    with pytest.raises(ValueError, match=r"image must hold real numbers, got complex128"):
+        sample(np.ones((H, W), complex), pts, z)
+    with pytest.raises(ValueError, match=r"grad_image must hold real numbers, got bool"):
+        splat_vjp(pts, z, np.ones((H, W), bool))
+    pol = np.zeros(2, np.int64)
+    with pytest.raises(ValueError, match=r"tau must hold real numbers, got complex128"):
+        timestamp_loss(pts, z, np.array([0.0, 1j]), pol, z, z, (H, W))
+    with pytest.raises(ValueError, match=r"u must hold real numbers, got bool"):
+        timestamp_images(pts, z, z, pol, [True, False], z, 0.0, (H, W))
+    with pytest.raises(ValueError, match=r"tau_refs must hold real numbers, got complex128"):
+        TimestampLoss((H, W), tau_refs=[0.0, 1.0 + 0.5j])
+    with pytest.raises(ValueError, match=r"v must hold real numbers, got complex128"):
+        warp(np.array(pts), np.array(z), np.zeros(2), np.zeros(2), np.array(z, complex), 0.0)
+    # integer inputs are still numbers (the weights of 1 / -1 polarities, integer event coordinates)
+    np.testing.assert_array_equal(splat([1, 2], [1, 1], (H, W), weight=[1, -1])[0, 1, 1:3], [1.0, -1.0])
+
+
 # ---------------------------------------------------------------- timestamp images and loss values
 
 
