@@ -68,6 +68,13 @@ def sample_bilinear(image: np.ndarray, qx: np.ndarray, qy: np.ndarray) -> np.nda
     return out.reshape(lead + qx.shape)  # (0-d points: reshape(*(), *()) was a TypeError)
 
 
+def _float_dtype(a) -> np.dtype:
+    """The dtype a field moved between grids comes back in: ``a``'s where it is a float one, else float64 (an
+    integer image's bilinear values were truncated to its integers: 2.5 came back 2)."""
+    dtype = np.asarray(a).dtype
+    return dtype if dtype.kind == "f" else np.dtype(np.float64)
+
+
 @dataclass(frozen=True, eq=False)
 class RectifiedEventSource:
     """An event source (``events_between_times``) whose events come out rectified by ``rectify``."""
@@ -170,22 +177,21 @@ class RawGrid:
             raise ValueError(f"the {what} is {tuple(shape)}, the rectified canvas is {self.canvas_shape}")
 
     def field(self, image: np.ndarray) -> np.ndarray:
-        """A scalar field (..., Hc, Wc) of the rectified canvas, on the raw grid (bilinear; its dtype kept). A
-        TypeError for one that holds no real numbers (a complex one lost its imaginary part, a bool mask came
-        back True wherever it touched a True pixel)."""
+        """A scalar field (..., Hc, Wc) of the rectified canvas, on the raw grid (bilinear; a float one's dtype
+        kept, an integer one's values float64). A TypeError for one that holds no real numbers (a complex one
+        lost its imaginary part, a bool mask came back True wherever it touched a True pixel)."""
         return self._field(image, "image")
 
     def _field(self, image, name: str) -> np.ndarray:
         a = real_f64(image, name)
         self._check(a.shape, "field")
-        return sample_bilinear(a, self._qx, self._qy).astype(np.asarray(image).dtype)
+        return sample_bilinear(a, self._qx, self._qy).astype(_float_dtype(image))
 
     def inverse_depth(self, image: np.ndarray) -> np.ndarray:
         """An inverse depth (Hc, Wc) of the rectified canvas, on the raw grid: :meth:`field`, then over
         ``depth_ratio`` (the raw camera's z) when the grid has one."""
         out = self._field(image, "inverse depth")
-        a = np.asarray(image)
-        return out if self.depth_ratio is None else (out / self.depth_ratio).astype(a.dtype)
+        return out if self.depth_ratio is None else (out / self.depth_ratio).astype(out.dtype)
 
     def depth(self, depth_raw_grid: np.ndarray) -> np.ndarray:
         """A depth (..., H, W) already on the raw grid but as the rectified camera's z, as the raw camera's
@@ -194,7 +200,7 @@ class RawGrid:
         a = np.asarray(depth_raw_grid)
         if a.shape[-2:] != self.shape:  # (a (W,) row was broadcast against the ratio, unsaid)
             raise ValueError(f"the depth is {a.shape}, the raw grid is {self.shape}")
-        return a if self.depth_ratio is None else (a * self.depth_ratio).astype(a.dtype)
+        return a if self.depth_ratio is None else (a * self.depth_ratio).astype(_float_dtype(a))
 
     def flow(self, flow: np.ndarray) -> np.ndarray:
         """A flow (2, Hc, Wc) of the rectified canvas (any unit of px per time), on the raw grid: ``J^-1``
@@ -206,7 +212,7 @@ class RawGrid:
         f = np.asarray(flow)
         if f.shape != (2, *self.canvas_shape):
             raise ValueError(f"the flow is {f.shape}, the rectified canvas is {self.canvas_shape}")
-        return self._to_raw(sample_bilinear(f64, self._qx, self._qy), f.dtype)
+        return self._to_raw(sample_bilinear(f64, self._qx, self._qy), _float_dtype(f))
 
     def _to_raw(self, fq: np.ndarray, dtype) -> np.ndarray:
         """``J^-1`` times the rectified flow ``fq`` (2, H, W) at each raw pixel's rectified point."""
@@ -258,7 +264,7 @@ class RawGrid:
             bu_c, bv_c = rotation_basis(camera, cx[beyond], cy[beyond])
             fq[0][beyond] += (bu_q - bu_c) @ w
             fq[1][beyond] += (bv_q - bv_c) @ w
-        return self._to_raw(fq, f.dtype)
+        return self._to_raw(fq, _float_dtype(f))
 
 
 @dataclass(frozen=True, eq=False)
@@ -311,7 +317,7 @@ class RectifiedSolver:
             raise ValueError(f"the result's flow is {flow.shape}, the rectified canvas is {grid.canvas_shape}")
         w = getattr(result, "angular_velocity_rad_per_s", None)
         if not np.any(flow):
-            raw_flow = np.zeros((2, *grid.shape), flow.dtype)
+            raw_flow = np.zeros((2, *grid.shape), _float_dtype(flow))
         elif self.camera is None or w is None:
             raw_flow = grid.flow(flow)
         else:

@@ -128,9 +128,39 @@ def test_fields_and_maps_that_hold_no_real_numbers_are_named():
         grid.rotating_flow(np.stack([field, field]), cam, np.zeros(3) + 1j)
     with pytest.raises(TypeError, match="qx must hold real numbers, got complex128"):
         sample_bilinear(field, mx + 0j, my)
-    # real fields keep their dtype, integers included
+    # float fields keep their dtype (integer ones come back float64: test_integer_fields_are_not_truncated)
     assert grid.field(field.astype(np.float32)).dtype == np.float32
-    assert grid.field((field * 10).astype(np.int32)).dtype == np.int32
+
+
+def test_integer_fields_are_not_truncated():
+    """An integer field kept its dtype, so its bilinear values were truncated (W y + x + 0.5 came back W y + x);
+    they come back float64, as the hand-computed values of img[y, x] = W y + x at (x + 0.5, y)."""
+    from cmax.camera import PinholeCamera
+    from cmax.rectified import RawGrid
+
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float64)
+    grid = RawGrid(xx + 0.5, yy, depth_ratio=np.full((H, W), 2.0))
+    img = (W * yy + xx).astype(np.int32)
+    want = W * yy + np.minimum(xx + 0.5, W - 1.0)  # (the last column's point clamped to the image)
+    for out in (grid.field(img), RawGrid(xx + 0.5, yy).inverse_depth(img)):
+        assert out.dtype == np.float64
+        np.testing.assert_allclose(out, want, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(grid.inverse_depth(img), want / 2.0, rtol=0, atol=1e-12)
+    ones = np.ones((H, W), np.int64)
+    assert grid.depth(ones).dtype == np.float64
+    np.testing.assert_array_equal(grid.depth(ones), 2.0)  # (int(1 * 2.0) was 2 by luck; 3 * 0.5 is not)
+    np.testing.assert_array_equal(RawGrid(xx + 0.5, yy, np.full((H, W), 0.5)).depth(3 * ones), 1.5)
+    # a flow of integers: the maps are a shift, J = I, so the flow is the field's own at the shifted points
+    flow = np.stack([img, -img])
+    cam = PinholeCamera(14.0, 14.0, 7.3, 5.6, (H, W))
+    for out in (grid.flow(flow), grid.rotating_flow(flow, cam, np.zeros(3))):
+        assert out.dtype == np.float64
+        np.testing.assert_allclose(out, np.stack([want, -want]), rtol=0, atol=1e-9)
+    wrap = RectifiedSolver(None, None, xx + 0.5, yy)
+    moved = wrap.to_raw(_Result(flow, inverse_depth=img, extras={"count": img}))
+    assert moved.flow_px_per_s.dtype == moved.inverse_depth.dtype == moved.extras["count"].dtype == np.float64
+    np.testing.assert_allclose(moved.extras["count"], want, rtol=0, atol=1e-12)
+    assert wrap.to_raw(_Result(np.zeros((2, H, W), np.int64))).flow_px_per_s.dtype == np.float64
 
 
 def test_bad_grid_settings_are_named():
