@@ -43,6 +43,7 @@ from torch.utils.data import Dataset
 
 from cmax.mvsec import MvsecData, MvsecFormatError
 from cmax.result_file import read_result, read_window_flow
+from eval._checks import flag
 
 from ._checks import image_size, is_count
 from .ops import offsets_from_sizes
@@ -126,9 +127,10 @@ class EventWindowDataset(Dataset):
         self.num_bins = int(num_bins)
         self.seed = int(seed)
         self.camera = camera
-        self.random_crop = bool(random_crop)
-        self.random_start = bool(random_start)
-        self.random_flip = bool(random_flip)
+        # (bool() took the text "no" as True and 0 / 1 as flags)
+        self.random_crop = flag("random_crop", random_crop, ValueError)
+        self.random_start = flag("random_start", random_start, ValueError)
+        self.random_flip = flag("random_flip", random_flip, ValueError)
         self.epoch = 0
         sizes, counts, slack = [], [], []
         for path in self.files:

@@ -128,6 +128,17 @@ def test_bad_input(sim_file, tmp_path):
         flat[0]
 
 
+def test_random_flags_must_be_bools(sim_file):
+    """bool() took the text "no" as True (a random crop / start / flip where none was asked for) and 1 as a flag."""
+    for name in ("random_crop", "random_start", "random_flip"):
+        for bad in ("no", "False", 1, None):
+            with pytest.raises(ValueError, match=f"{name} must be True or False, got {bad!r}"):
+                EventWindowDataset(sim_file, num_events=N, crop=CROP, **{name: bad})
+    ds = EventWindowDataset(sim_file, num_events=N, crop=CROP, random_crop=np.bool_(True), random_flip=False)
+    assert (ds.random_crop, ds.random_start, ds.random_flip) == (True, False, False)
+    assert type(ds.random_crop) is bool
+
+
 def test_random_flip_mirrors_events_and_is_seeded(sim_file):
     plain = EventWindowDataset(sim_file, num_events=N, crop=CROP, num_bins=5, seed=4)
     flipped = EventWindowDataset(sim_file, num_events=N, crop=CROP, num_bins=5, seed=4, random_flip=True)
