@@ -39,6 +39,7 @@ from .events import (
     TIME_STEP_WARN_S,
     Events,
     EventsError,
+    _number,
     float_time_step,
     from_mvsec,
     implausible_time,
@@ -454,8 +455,13 @@ class MvsecData(LazyHdf5):
         each). If they disagree (a file whose indices follow another convention), a warning is issued
         and every window's range is found from the event times instead (:meth:`search_time`), so the
         windows always hold exactly the events with ``t0_s <= t < t1_s``.
+
+        ``dt``, ``step``, ``start`` and ``stop`` are integers (a TypeError naming the argument otherwise: int()
+        truncated a ``dt`` of 2.5 to 2, and took the text "2" and True as numbers of frames).
         """
-        dt, step, start = int(dt), int(step), int(start)
+        dt, step, start = (_number(v, name, integer=True) for v, name in ((dt, "dt"), (step, "step"),
+                                                                           (start, "start")))
+        stop = None if stop is None else _number(stop, "stop", integer=True)
         if dt < 1:
             raise ValueError(f"dt must be >= 1 frame, got {dt}")
         if step < 1:
@@ -465,7 +471,7 @@ class MvsecData(LazyHdf5):
         m = ts.shape[0]
         if inds.shape[0] != m:
             raise self._err("image_raw_event_inds", f"has {inds.shape[0]} entries but image_raw_ts has {m}")
-        last = m - dt if stop is None else min(int(stop), m - dt)
+        last = m - dt if stop is None else min(stop, m - dt)
         frames = list(range(max(start, 0), max(last, 0), step))
         if frames:
             bad = self._check_inds(ts, inds, sorted({frames[0], frames[-1] + dt, *np.linspace(

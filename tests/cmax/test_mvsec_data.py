@@ -118,6 +118,18 @@ def test_frame_windows_hold_the_events_of_the_half_open_span(tmp_path):
     data.close()
 
 
+def test_frame_windows_refuse_frame_counts_that_are_not_integers(tmp_path):
+    """int() truncated a dt of 2.5 to 2 (the windows of dt = 2, unsaid) and took "2" and True as frame counts."""
+    path, _, ts, _, _ = _sequence(tmp_path)
+    with MvsecData(path) as data:
+        for name, bad in (("dt", 2.5), ("dt", True), ("step", "2"), ("start", 1.5), ("stop", 3.9), ("dt", None)):
+            with pytest.raises(TypeError, match=f"{name} must be an integer, got {bad!r}"):
+                data.frame_windows(**{"dt": 1, name: bad})
+        # numpy integers are integers
+        windows = data.frame_windows(np.int64(2), step=np.int32(3), start=np.uint8(1), stop=np.int64(5))
+        assert [w[:2] for w in windows] == [(ts[1], ts[3]), (ts[4], ts[6])]
+
+
 def test_pickles_as_path_and_reopens(tmp_path):
     path, ev, _, _, _ = _sequence(tmp_path)
     data = MvsecData(path, "left").open()
