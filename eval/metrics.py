@@ -182,11 +182,31 @@ def flow_error(pred_px, gt_px, event_count_image, protocol: FlowProtocol, outdoo
             "zero_flow_aee": float(mag.mean()), "zero_flow_outlier_pct": float(outliers(mag))}
 
 
+def _figures(where: str, row, keys: tuple[str, ...]) -> dict:
+    """``row``'s ``keys`` as floats and its ``n_pixels`` as an int >= 0; a :class:`MetricsError` naming the window
+    (``where``) and the key otherwise. A string figure was numpy's bare "ufunc 'isnan' not supported" (or, as
+    ``n_pixels``, read by int(), as was 10.7 pixels), True was 1.0, and a missing key a bare KeyError."""
+    if not hasattr(row, "keys"):
+        raise MetricsError(f"{where} must be a dict of figures, got {type(row).__name__}")
+    out = {}
+    for key in (*keys, "n_pixels"):
+        if key not in row:
+            raise MetricsError(f"{where} has no {key!r} (it has {sorted(map(str, row.keys()))})")
+        try:
+            out[key] = _number(row[key], f"{where}[{key!r}]", integer=key == "n_pixels")
+        except TypeError as exc:
+            raise MetricsError(str(exc)) from None
+    if out["n_pixels"] < 0:
+        raise MetricsError(f"{where}['n_pixels'] must be >= 0, got {out['n_pixels']}")
+    return out
+
+
 def aggregate_flow_errors(per_window: Iterable[dict]) -> dict:
     """Sequence figures: mean over windows of ``aee`` and ``outlier_pct`` (windows with
     ``n_pixels == 0`` are skipped). Returns dict ``aee``, ``outlier_pct``, ``n_windows`` (used),
-    ``n_empty`` (skipped), ``n_pixels`` (total)."""
-    rows = list(per_window)
+    ``n_empty`` (skipped), ``n_pixels`` (total). A :class:`MetricsError` names the window and key of a figure
+    that is no real number (``n_pixels``: no integer >= 0) or is missing."""
+    rows = [_figures(f"per_window[{i}]", r, ("aee", "outlier_pct")) for i, r in enumerate(per_window)]
     used = [r for r in rows if int(r["n_pixels"]) > 0]
     # a NaN figure of a window with pixels made the sequence figure NaN without a word (an inf one, of a huge but
     # finite prediction, is kept)
@@ -251,8 +271,13 @@ def depth_errors(pred_m, gt_m, event_mask, thresholds: Sequence[float] = (10.0, 
 
 def aggregate_depth_errors(per_frame: Iterable[dict]) -> dict:
     """Mean over frames of :func:`depth_errors` results, per threshold (frames without pixels skipped):
-    ``{c: {"error_m", "n_frames", "n_empty"}}``."""
-    frames = list(per_frame)
+    ``{c: {"error_m", "n_frames", "n_empty"}}``. A :class:`MetricsError` names the frame, threshold and key of a
+    figure that is no real number (``n_pixels``: no integer >= 0) or is missing."""
+    frames = []
+    for i, frame in enumerate(per_frame):
+        if not hasattr(frame, "items"):
+            raise MetricsError(f"per_frame[{i}] must be a dict of thresholds, got {type(frame).__name__}")
+        frames.append({c: _figures(f"per_frame[{i}][{c!r}]", v, ("error_m",)) for c, v in frame.items()})
     out: dict = {}
     for frame in frames:
         for c in frame:

@@ -518,6 +518,41 @@ def test_aggregation_refuses_a_non_finite_figure_of_a_window_with_pixels():
         aggregate_depth_errors(frames)
 
 
+def test_aggregation_names_the_window_and_key_of_a_figure_that_is_no_number():
+    """A string figure was numpy's bare "ufunc 'isnan' not supported" (the text "10" as n_pixels was read by int(),
+    as were 10.7 pixels), True was an AEE of 1.0 and a missing key a bare KeyError."""
+    ok = {"aee": 1.0, "outlier_pct": 0.0, "n_pixels": 4}
+    w, f = r"per_window\[1\]", r"per_frame\[1\]\[10\.0\]"
+    for bad, message in (
+            ({"aee": "1.5", "outlier_pct": 0.0, "n_pixels": 5}, w + r"\['aee'\] must be a real number, got '1.5'"),
+            ({"aee": 1.0, "outlier_pct": None, "n_pixels": 5}, w + r"\['outlier_pct'\] must be a real number"),
+            ({"aee": True, "outlier_pct": 0.0, "n_pixels": 5}, w + r"\['aee'\] must be a real number, got True"),
+            ({"aee": 1.0, "outlier_pct": 0.0, "n_pixels": "10"}, w + r"\['n_pixels'\] must be an integer"),
+            ({"aee": 1.0, "outlier_pct": 0.0, "n_pixels": 10.7}, w + r"\['n_pixels'\] must be an integer"),
+            ({"aee": 1.0, "outlier_pct": 0.0, "n_pixels": -1}, w + r"\['n_pixels'\] must be >= 0"),
+            ({"aee": 1.0, "n_pixels": 5}, w + r" has no 'outlier_pct'"),
+            ({"aee": "x", "outlier_pct": 0.0, "n_pixels": 0}, w + r"\['aee'\]"),  # (empty: still no text)
+            ([1.0, 0.0, 5], w + r" must be a dict of figures, got list"),
+    ):
+        with pytest.raises(MetricsError, match=message):
+            aggregate_flow_errors([ok, bad])
+    # numpy scalars are numbers: the mean of the windows with pixels, by hand
+    a = aggregate_flow_errors([ok, {"aee": np.float32(3.0), "outlier_pct": np.float64(50.0), "n_pixels": np.int64(2)}])
+    assert (a["aee"], a["outlier_pct"], a["n_pixels"]) == (2.0, 25.0, 6) and type(a["n_pixels"]) is int
+    good = {10.0: {"error_m": 1.0, "n_pixels": 5}}
+    for bad, message in (
+            ({10.0: {"error_m": "1.5", "n_pixels": 3}}, f + r"\['error_m'\] must be a real number"),
+            ({10.0: {"error_m": 1.5, "n_pixels": "3"}}, f + r"\['n_pixels'\] must be an integer"),
+            ({10.0: {"error_m": 1.5}}, f + r" has no 'n_pixels'"),
+            ({10.0: 1.5}, f + r" must be a dict of figures"),
+            (None, r"per_frame\[1\] must be a dict of thresholds, got NoneType"),
+    ):
+        with pytest.raises(MetricsError, match=message):
+            aggregate_depth_errors([good, bad])
+    assert aggregate_depth_errors([good, {10.0: {"error_m": np.float64(3.0), "n_pixels": np.int32(1)}}])[10.0] == {
+        "error_m": 2.0, "n_frames": 2, "n_empty": 0}
+
+
 def test_depth_thresholds_must_be_a_sequence_of_numbers():
     """A scalar threshold was a bare 'float object is not iterable', a string's characters were parsed as numbers
     (or numpy's bare ValueError), and True was a 1 m threshold."""
