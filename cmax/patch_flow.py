@@ -50,8 +50,9 @@ Method (deterministic: no random start; the dither below is seeded):
 from __future__ import annotations
 
 import math
+import numbers
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from functools import lru_cache
 
 import numpy as np
@@ -76,6 +77,49 @@ def _blas_controller() -> ThreadpoolController:
     if _CONTROLLER is None:  # created after numpy/scipy are loaded, so it sees their BLAS
         _CONTROLLER = ThreadpoolController()
     return _CONTROLLER
+
+
+# Upper bounds of PatchFlowConfig's integer fields, each with its reason (a typo such as 10**30 was taken: the
+# search refinement, propagation and context-ring loops ran for ever, a canvas margin asked numpy for an array
+# beyond its dimensions, and an integer past int64 failed numpy's isfinite here, or the result file's attribute
+# after the whole solve). Measured on a 30k-event 346 x 260 window (0.15 s with the defaults): 100 propagation
+# rounds 0.4 s, a 101-step search 1.5 s, a 2048 px margin 1.4 s.
+_EVENTS_BOUND = (10 ** 12, "events: more than any window holds")
+_PIXELS_BOUND = (65536, "pixels: wider than any sensor, one patch")
+_UPPER_BOUNDS = {
+    "patch_size": _PIXELS_BOUND,
+    "coarse_patch_sizes": _PIXELS_BOUND,
+    "refine_block_px": _PIXELS_BOUND,
+    "canvas_margin_px": (2048, "pixels of padding on each side of every level's canvas, and the flow's bound in "
+                               "px per window; the default is 48"),
+    "max_iter": (100000, "L-BFGS iterations per level; the defaults are 10-20"),
+    "level_max_events": _EVENTS_BOUND,
+    "search_max_events": _EVENTS_BOUND,
+    "propagation_max_events": _EVENTS_BOUND,
+    "min_events": _EVENTS_BOUND,
+    "search_min_events": _EVENTS_BOUND,
+    "min_pixels": (10 ** 12, "distinct pixels: more than any sensor has"),
+    "search_steps": (101, "flows per axis of the search grid, each level scores its square; the default is 9"),
+    "search_refine_rounds": (64, "each halves the step: 64 reach 2**-64 of the grid spacing"),
+    "propagation_rounds": (1000, "rounds over every patch; the default is 2"),
+    "final_context_rings": (1000, "rings of patches: more than any grid is wide"),
+    "search_levels": (2 ** 63 - 1, "the largest integer a result file's attribute holds"),
+    "dither_seed": (2 ** 63 - 1, "the largest integer a result file's attribute holds"),
+}
+_INT64_MAX = 2 ** 63 - 1
+
+
+def _check_upper_bounds(config) -> None:
+    """ValueError naming the first field of ``config`` above its bound in :data:`_UPPER_BOUNDS`, or the first
+    numeric field holding an integer beyond int64 (a float field too: 10**30 given for ``ftol``)."""
+    for f in fields(config):
+        value = getattr(config, f.name)
+        values = value if isinstance(value, tuple) else (value,)
+        if not all(isinstance(v, numbers.Integral) and not isinstance(v, bool) for v in values):
+            continue  # (floats: finite where declared, by check_field_types; other fields: the config's own checks)
+        bound, why = _UPPER_BOUNDS.get(f.name, (_INT64_MAX, "the largest integer a result file's attribute holds"))
+        if max(values, default=0) > bound:
+            raise ValueError(f"PatchFlowConfig.{f.name} must be at most {bound} ({why}), got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -207,6 +251,9 @@ class PatchFlowConfig:
 
     def __post_init__(self) -> None:
         check_field_types(self)
+        _check_upper_bounds(self)
+        if self.dither_seed < 0:  # (numpy's bare "expected non-negative integer" when the solver was made)
+            raise ValueError(f"PatchFlowConfig.dither_seed must be an integer >= 0, got {self.dither_seed!r}")
         if self.model not in MODELS:
             raise ValueError(f"unknown patch model {self.model!r}; use one of {MODELS}")
         if self.patch_size < 1 or any(s < 1 for s in self.coarse_patch_sizes):

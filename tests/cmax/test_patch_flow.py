@@ -205,6 +205,53 @@ def test_config_fields_hold_their_declared_types(kwargs, message):
     assert PatchFlowConfig(tau_refs=np.array([0.0, 1.0])).tau_refs == (0.0, 1.0)
 
 
+@pytest.mark.parametrize("name, bound, why", [
+    ("search_refine_rounds", 64, "each halves the step"),  # (ran for ever)
+    ("propagation_rounds", 1000, "rounds over every patch"),  # (ran for ever)
+    ("final_context_rings", 1000, "rings of patches"),  # (ran for ever)
+    ("canvas_margin_px", 2048, "pixels of padding"),  # (numpy's "Maximum allowed dimension exceeded")
+    ("search_steps", 101, "flows per axis of the search grid"),  # (a bare isfinite TypeError; 2**63: IndexError)
+    ("min_events", 10 ** 12, "events: more than any window holds"),  # (a bare isfinite TypeError)
+    ("search_max_events", 10 ** 12, "events"),  # (taken; the result file's attribute failed after the solve)
+    ("propagation_max_events", 10 ** 12, "events"),
+    ("search_min_events", 10 ** 12, "events"),
+    ("min_pixels", 10 ** 12, "distinct pixels"),
+    ("patch_size", 65536, "pixels: wider than any sensor"),
+    ("refine_block_px", 65536, "pixels"),
+    ("dither_seed", 2 ** 63 - 1, "the largest integer a result file's attribute holds"),
+])
+def test_config_integers_have_upper_bounds(name, bound, why, tmp_path):
+    """An integer field of 10**30 (a typo) was taken: the search refinement, the propagation and the context
+    rings looped for ever, a canvas margin was numpy's "Maximum allowed dimension exceeded", and others a bare
+    numpy TypeError or the result file's attribute failing after the whole solve. The bound itself is taken."""
+    import h5py
+
+    for bad in (bound + 1, 10 ** 30):
+        with pytest.raises(ValueError, match=rf"PatchFlowConfig.{name} must be at most {bound} \({why}"):
+            PatchFlowConfig(**{name: bad})
+    extra = {"search_range_px": 24.0} if name == "canvas_margin_px" else {}
+    c = PatchFlowConfig(**{name: bound}, **extra)
+    assert getattr(c, name) == bound
+    with h5py.File(tmp_path / "attrs.h5", "w") as f:  # (what a result file records)
+        for key, value in c.to_attrs().items():
+            f.attrs[key] = value
+        assert f.attrs[name] == bound
+
+
+def test_config_tuple_and_float_fields_are_bounded_too():
+    for kwargs, message in (
+            ({"max_iter": (20, 20, 100001, 10)}, r"max_iter must be at most 100000 \(L-BFGS iterations"),
+            ({"level_max_events": (4000, 10 ** 30, 0, 0)}, r"level_max_events must be at most 1000000000000"),
+            ({"coarse_patch_sizes": (64, 10 ** 30)}, r"coarse_patch_sizes must be at most 65536"),
+            ({"search_levels": (2, 2 ** 63)}, r"search_levels must be at most 9223372036854775807"),
+            ({"ftol": 10 ** 30}, r"ftol must be at most 9223372036854775807"),  # (a bare isfinite TypeError)
+            ({"dither_seed": -1}, r"dither_seed must be an integer >= 0"),  # (numpy's bare error in the solve)
+    ):
+        with pytest.raises(ValueError, match=f"PatchFlowConfig.{message}"):
+            PatchFlowConfig(**kwargs)
+    assert PatchFlowConfig(max_iter=(100000,) * 4, ftol=1e30).max_iter == (100000,) * 4
+
+
 def test_config_attrs_are_plain():
     attrs = PatchFlowConfig().to_attrs()
     assert attrs["patch_size"] == 16 and isinstance(attrs["level_scales"], list)
