@@ -2221,17 +2221,21 @@ def _disk_full_kept(args) -> str:
     return "nothing was written; run again once there is room"
 
 
-def _out_of_memory_kept(args) -> str:
+def _out_of_memory_kept(args, what: str = "") -> str:
     """What a command stopped by a MemoryError left and how to go on. A resume continues only the same windows
     and settings (``--resume`` refuses others), so with it only the memory may change; less work at once (fewer
-    events per window, a smaller batch) is a new run."""
+    events per window, a smaller batch) is a new run. ``what``: the error's own words, printed before this; a
+    training step's MemoryError already says that the last good checkpoint is kept (``learned.train``), which
+    this then does not say again (the message said "checkpoint is kept" twice)."""
     if args.command == "train":
         if not (Path(args.out) / "checkpoint.pt").is_file():
             return ("no checkpoint was written yet: run again without --resume with more memory free, or with a "
                     "smaller batch_size or num_events (--config)")
-        return ("the run's last checkpoint is kept, run again with --resume with more memory free (num_workers may "
-                "change on a resume) to continue from it; a smaller batch_size or num_events is a new run, in "
-                "another run folder")
+        resume = ("run again with --resume with more memory free (num_workers may change on a resume) to continue "
+                  "from {}; a smaller batch_size or num_events is a new run, in another run folder")
+        if "checkpoint is kept" in what:  # (a training step's MemoryError, which names the checkpoint)
+            return resume.format("that checkpoint")
+        return "the run's last checkpoint is kept, " + resume.format("it")
     if args.command == "solve":
         return ("finished windows are kept, run again with --resume with more memory free or fewer --jobs to "
                 "continue; other windows (fewer events per window, a shorter --window-ms) are a new run "
@@ -2313,7 +2317,7 @@ def main(argv: list[str] | None = None, *, nested: bool = False) -> int:
         if nested:
             raise
         what = " ".join(str(exc).split()) or "an allocation failed"
-        print(f"cmax: error: out of memory ({what}); {_out_of_memory_kept(args)}", file=sys.stderr)
+        print(f"cmax: error: out of memory ({what}); {_out_of_memory_kept(args, what)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         if nested:

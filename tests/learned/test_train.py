@@ -170,8 +170,9 @@ def test_a_cuda_out_of_memory_step_is_named_with_its_batch_size_and_what_was_kep
             assert main(["train", "--data", str(sim_file), "--out", str(copy), "--resume", "--steps", "7",
                          "--no-progress"]) == 2
         err = capsys.readouterr().err
-        assert re.search(r"^cmax: error: out of memory \(" + message + r"\); the run's last checkpoint is kept, run "
-                         r"again with --resume .*a smaller batch_size or num_events is a new run", err, re.M), err
+        assert re.search(r"^cmax: error: out of memory \(" + message + r"\); run again with --resume .* to continue "
+                         r"from that checkpoint; a smaller batch_size or num_events is a new run", err, re.M), err
+        assert err.count("checkpoint is kept") == 1  # (the advice said it again)
         assert "Traceback" not in err
         assert load_checkpoint(copy / "checkpoint.pt")["step"] == 6
         assert _rows(copy / "metrics.csv") == _rows(run / "metrics.csv")[:7]  # (no row of the failed step)
@@ -207,8 +208,9 @@ def test_a_cpu_allocation_failure_in_a_step_is_a_memory_error_and_other_runtime_
                 assert main(["train", "--data", str(sim_file), "--out", str(copy), "--resume", "--steps", "7",
                              "--no-progress"]) == 2
                 err = capsys.readouterr().err
-                assert re.search(r"^cmax: error: out of memory \(step 7: cpu ran out of memory with batch_size 2 .*; "
-                                 r"the run's last checkpoint is kept, run again with --resume", err, re.M), err
+                assert re.search(r"^cmax: error: out of memory \(step 7: cpu ran out of memory with batch_size 2 .*\); "
+                                 r"run again with --resume .* from that checkpoint", err, re.M), err
+                assert err.count("checkpoint is kept") == 1
                 assert "Traceback" not in err
     for words in ("mat1 and mat2 shapes cannot be multiplied (2x3 and 4x5)",
                   "not enough memory to hold the cache",  # (memory, but not torch's CPU allocator)

@@ -738,6 +738,14 @@ def test_running_out_of_memory_in_training_advises_what_a_resume_allows(tmp_path
     kept = _out_of_memory_kept(args)
     assert kept.startswith("the run's last checkpoint is kept, run again with --resume with more memory free")
     assert "batch_size or num_events is a new run" in kept
+    # a training step's MemoryError already says the checkpoint is kept: the advice does not say it again (the
+    # printed message said "checkpoint is kept" twice)
+    what = "step 7: cpu ran out of memory with batch_size 2 (...); stopped, the last good checkpoint is kept (x)"
+    after = _out_of_memory_kept(args, what)
+    assert after == ("run again with --resume with more memory free (num_workers may change on a resume) to continue "
+                     "from that checkpoint; a smaller batch_size or num_events is a new run, in another run folder")
+    assert f"{what}; {after}".count("checkpoint is kept") == 1
+    assert _out_of_memory_kept(args, "Unable to allocate 1.46 TiB for an array") == kept  # (it says nothing kept)
     assert "num_workers" in _RESUMABLE_CHANGES and not {"batch_size", "num_events"} & set(_RESUMABLE_CHANGES)
 
 
