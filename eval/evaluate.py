@@ -59,9 +59,11 @@ Output, in ``out_dir`` (written atomically; nothing half-written):
      "depth": {"10": m, "20": m, "30": m}, "depth_details": {...},      # when the result has metric depth
      "depth_scale_aligned": {"10": m, ...},   # instead, for a relative (monocular) inverse depth
      "depth_by_rectified_region": {"inside": {"10": m, ...}, "beyond": {...}, "scores": "depth",
-                                   "beyond_fraction_of_raw_pixels": f, "calibration": path},
+                                   "beyond_fraction_of_raw_pixels": f, "calibration": path,
+                                   "rectification_maps": "map files" or "computed from the calibration"},
                              # a result solved on rectified events (--rectify): the raw pixels whose
                              # rectified point lies inside / beyond the rectified image, scored apart
+                             # (the maps: the calibration folder's files, else computed from it)
      "figures": ["figures/window_00012.png", ...]}
 
   read by :func:`eval.tables.load_results`.
@@ -778,30 +780,61 @@ def _evaluate_depth(inp: _Inputs, ks: list[int], key: str, align: bool = False,
             "regions": by_region}
 
 
-def _rectified_region(inp: _Inputs) -> tuple[np.ndarray | None, str]:
+def _rectified_region(inp: _Inputs) -> tuple[np.ndarray | None, str, str]:
     """For a result solved on rectified events (its ``rectified_events`` attribute: ``cmax solve --rectify``,
     ``cmax predict --model egodepth`` with ``rectify``), the raw pixels whose rectified point lies inside
-    the rectified image (the maps of the calibration the result names, ``calibration_file`` or
-    ``calibration``, of its ``camera``) and that calibration; else (None, why not, or "" for a result on raw
-    pixels)."""
+    the rectified image, the calibration they come from and where its maps came from ("map files", or
+    "computed from the calibration" as the solve records it);
+    else (None, why not, or "" for a result on raw pixels, "").
+
+    The maps are those ``cmax solve --rectify`` used: the map files of the calibration the result names
+    (``calibration_file`` or ``calibration``) where its folder has any, else computed from that calibration's
+    entry of the result's ``camera`` (cam0, cam1 for "right"; an entry without rectification completed by
+    :meth:`eval.calibration.CameraCalibration.with_monocular_rectification`; an Event Camera Dataset calib.txt
+    of the result's sensor size). (A folder without map files got only a note: no split.)"""
     attrs = inp.pred.attrs
     if not attrs.get("rectified_events"):
-        return None, ""
+        return None, "", ""
     named = attrs.get("calibration_file") or attrs.get("calibration")
-    from eval.calibration import CalibrationError, calibration_maps, find_camchain
+    from eval.calibration import (
+        CalibrationError,
+        calibration_maps,
+        computed_rectification_maps,
+        find_camchain,
+        has_calibration_maps,
+        is_calib_txt,
+        read_calib_txt,
+        read_camera,
+    )
 
+    size = tuple(int(v) for v in inp.sensor_size)
+    right = attrs.get("camera") == "right"
+    kind = "map files"
     try:
         if not named or not Path(str(named)).exists():
             raise CalibrationError(f"{named or 'no calibration'} not found")
-        right = attrs.get("camera") == "right"
-        maps = calibration_maps(find_camchain(named), need_right=right, sensor_size=tuple(inp.sensor_size))
+        path = find_camchain(named)  # (a camchain yaml, or a calib.txt, as the file or its folder's)
+        if has_calibration_maps(path):
+            maps = calibration_maps(path, need_right=right, sensor_size=size)
+            mx, my = (maps.right_x, maps.right_y) if right else (maps.left_x, maps.left_y)
+        else:  # (as cmax solve --rectify: the maps computed from the calibration)
+            key = "cam1" if right else "cam0"
+            if is_calib_txt(path):
+                key = "calib.txt"
+                entry = read_calib_txt(path, size)
+            else:
+                entry = read_camera(path, key)
+            mx, my = computed_rectification_maps(entry.with_monocular_rectification(), f"{path}: {key}")
+            if mx.shape != size:
+                raise CalibrationError(f"{path}: {key}: its resolution is {mx.shape[1]} x {mx.shape[0]} (W x H), the "
+                                       f"result's sensor {size[1]} x {size[0]}")
+            kind = "computed from the calibration"
     except CalibrationError as exc:
-        return None, f"the depth is not scored apart inside and beyond the rectified image: {exc}"
-    mx, my = (maps.right_x, maps.right_y) if right else (maps.left_x, maps.left_y)
+        return None, f"the depth is not scored apart inside and beyond the rectified image: {exc}", ""
     h, w = mx.shape
     with np.errstate(invalid="ignore"):
         inside = (mx >= -0.5) & (mx <= w - 0.5) & (my >= -0.5) & (my <= h - 0.5)
-    return inside, str(named)
+    return inside, str(named), kind
 
 
 def _depth_figures(inp: _Inputs, ks: list[int], key: str, out_dir: Path, count: int, sequence: str,
@@ -1020,7 +1053,7 @@ def _evaluate_extras_and_draw(inp: _Inputs, metrics: dict, records: list, by_k: 
         # a result solved on rectified events: its depth also scored apart at the raw pixels whose rectified
         # point lies inside the rectified image and at those beyond it (a fisheye's periphery: on the
         # rectified image no events there, the depth the border's; measured on a covering canvas)
-        inside, source = _rectified_region(inp)
+        inside, source, maps_kind = _rectified_region(inp)
         d = _evaluate_depth(inp, depth_ks, depth_key, align,
                             None if inside is None else {"inside": inside, "beyond": ~inside})
         if d is None:
@@ -1039,7 +1072,8 @@ def _evaluate_extras_and_draw(inp: _Inputs, metrics: dict, records: list, by_k: 
             if inside is not None:
                 metrics["depth_by_rectified_region"] = {
                     **d["regions"], "scores": "depth_scale_aligned" if align else "depth",
-                    "beyond_fraction_of_raw_pixels": float(np.mean(~inside)), "calibration": source}
+                    "beyond_fraction_of_raw_pixels": float(np.mean(~inside)), "calibration": source,
+                    "rectification_maps": maps_kind}
             elif source:
                 metrics.setdefault("notes", []).append(source)
             if figures > 0:

@@ -3,6 +3,7 @@ resume, metrics.json for the tables, figures, the depth and egomotion hooks."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import warnings
 
@@ -923,6 +924,90 @@ def test_depth_is_scored_on_the_raw_grid_when_the_gt_has_it(tmp_path):
     assert run(seq, exact, tmp_path / "out2")["depth"]["10"] == pytest.approx(0.0, abs=1e-6)
     plain = make_sequence(tmp_path / "plain")
     assert run(plain, pred, tmp_path / "out3", check_names=False)["depth_details"]["gt_key"] == "depth_image_rect"
+
+
+def test_the_rectified_region_split_of_a_calibration_without_map_files_uses_computed_maps(seq, tmp_path):
+    """``cmax solve --rectify`` computes the maps from the calibration where its folder has no map files; the
+    evaluation's depth split inside / beyond the rectified image read map files only, so such a result got a
+    note and no split. It now computes them the same way: cam0's (cam1's for camera "right", each completed
+    by the monocular R = identity, P = [K | 0]) or a calib.txt's, and the split equals that of the same maps
+    written as files. A prediction exact inside the rectified image and 2 m off beyond it scores 0 and 2."""
+    from eval.calibration import (
+        CameraCalibration,
+        StereoCalibration,
+        computed_rectification_maps,
+        read_calib_txt,
+        write_camchain,
+        write_rectification_maps,
+    )
+
+    def radtan(k1, cx):  # barrel distortion: the corners' rectified points lie beyond the image
+        return CameraCalibration(intrinsics=(30.0, 31.0, cx, 14.7), distortion_model="radtan",
+                                 distortion_coeffs=[k1, 0.05, 0.002, -0.001], resolution=(W, H),
+                                 rectification_matrix=None, projection_matrix=None)
+
+    stereo = StereoCalibration(radtan(-0.3, 19.6), radtan(-0.2, 20.4))
+    bare, with_files, ecd, ecd_files = (tmp_path / n for n in ("bare", "files", "ecd", "ecd_files"))
+    for folder in (bare, with_files, ecd, ecd_files):
+        folder.mkdir()
+    write_camchain(bare / "camchain.yaml", stereo)
+    write_camchain(with_files / "camchain.yaml", stereo)
+    maps = {side: computed_rectification_maps(cal.with_monocular_rectification())
+            for side, cal in (("left", stereo.left), ("right", stereo.right))}
+    write_rectification_maps(with_files, "scene", *maps["left"], *maps["right"])
+    for folder in (ecd, ecd_files):
+        (folder / "calib.txt").write_text("30.0 31.0 19.6 14.7 -0.3 0.05 0.002 -0.001 0.0\n")
+    maps["calib.txt"] = computed_rectification_maps(read_calib_txt(ecd / "calib.txt", (H, W))
+                                                    .with_monocular_rectification())
+    write_rectification_maps(ecd_files, "scene", *maps["calib.txt"])
+    cases = [("left", bare / "camchain.yaml", with_files / "camchain.yaml"),
+             ("calib.txt", ecd / "calib.txt", ecd_files / "calib.txt")]
+    for side, computed, files in cases:
+        mx, my = maps[side]
+        inside = (mx >= -0.5) & (mx <= W - 0.5) & (my >= -0.5) & (my <= H - 0.5)  # (the naive reference)
+        assert 0.05 < (~inside).mean() < 0.6, side
+        depth = np.broadcast_to(np.where(inside, 5.0, 7.0), (16, H, W)).astype(np.float32)  # (the GT: 5 m)
+        split = {}
+        for kind, calib in (("computed", computed), ("files", files)):
+            pred = make_pred(tmp_path / f"{side}_{kind}.h5", seq["data"], 1, lambda k, t0, t1: V,
+                             extras={"depth_m": depth}, attrs={"method": "toy", "rectified_events": True,
+                                                               "calibration_file": str(calib)})
+            m = run(seq, pred, tmp_path / f"out_{side}_{kind}")
+            assert not [n for n in m.get("notes", []) if "rectified image" in n], (side, kind, m.get("notes"))
+            split[kind] = m["depth_by_rectified_region"]
+        assert split["computed"].pop("rectification_maps") == "computed from the calibration"
+        assert split["files"].pop("rectification_maps") == "map files"
+        assert (split["computed"].pop("calibration"), split["files"].pop("calibration")) == (str(computed), str(files))
+        assert split["computed"] == split["files"], side
+        assert split["computed"]["beyond_fraction_of_raw_pixels"] == pytest.approx((~inside).mean())
+        for c in ("10", "20", "30"):
+            assert split["computed"]["inside"][c] == pytest.approx(0.0, abs=1e-6)
+            assert split["computed"]["beyond"][c] == pytest.approx(2.0, abs=1e-6)
+    # the right camera's result: cam1's maps (its own evaluation needs a right camera's GT; the region alone)
+    from types import SimpleNamespace
+
+    def region(calib, **attrs):
+        inp = SimpleNamespace(pred=SimpleNamespace(attrs={"rectified_events": True, "calibration_file": str(calib),
+                                                          **attrs}), sensor_size=(H, W))
+        return ev_mod._rectified_region(inp)
+
+    mx, my = maps["right"]
+    want = (mx >= -0.5) & (mx <= W - 0.5) & (my >= -0.5) & (my <= H - 0.5)
+    for folder, kind in ((bare, "computed from the calibration"), (with_files, "map files")):  # (a folder named)
+        inside, source, how = region(folder, camera="right")
+        np.testing.assert_array_equal(inside, want)
+        assert (source, how) == (str(folder), kind)
+    assert not np.array_equal(want, region(bare)[0])  # (cam0's differ)
+    # a calibration of another resolution than the result's sensor: a note naming it, no split
+    write_camchain(tmp_path / "other.yaml", StereoCalibration(
+        *(dataclasses.replace(c, resolution=(W + 2, H)) for c in (stereo.left, stereo.right))))
+    pred = make_pred(tmp_path / "other.h5", seq["data"], 1, lambda k, t0, t1: V,
+                     extras={"depth_m": np.full((16, H, W), 5.0, np.float32)},
+                     attrs={"method": "toy", "rectified_events": True,
+                            "calibration_file": str(tmp_path / "other.yaml")})
+    m = run(seq, pred, tmp_path / "out_other")
+    assert "depth_by_rectified_region" not in m
+    assert any(f"its resolution is {W + 2} x {H} (W x H), the result's sensor {W} x {H}" in n for n in m["notes"])
 
 
 def test_crop_only_flow_under_a_full_frame_protocol_warns(seq, tmp_path):
