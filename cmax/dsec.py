@@ -34,8 +34,8 @@ from ._text import line_tokens
 from .events import Events, EventsError, _number, _sensor_size, from_arrays, time_windows
 from .mvsec import LazyHdf5
 
-__all__ = ["DSEC_SENSOR_SIZE", "DsecEvents", "DsecFormatError", "WindowSpans", "is_dsec_events", "read_rectify_map",
-           "read_window_spans"]
+__all__ = ["DSEC_SENSOR_SIZE", "DsecEvents", "DsecFormatError", "WindowSpans", "is_dsec_events", "is_dsec_file",
+           "read_rectify_map", "read_window_spans"]
 
 #: (H, W) of DSEC's event cameras (Prophesee Gen3.1, VGA).
 DSEC_SENSOR_SIZE = (480, 640)
@@ -60,6 +60,19 @@ def is_dsec_events(f: h5py.File) -> bool:
     """Whether an open HDF5 file has DSEC's event layout (a group ``events`` with datasets x, y, t, p)."""
     group = f.get("events")
     return isinstance(group, h5py.Group) and all(isinstance(group.get(k), h5py.Dataset) for k in _KEYS)
+
+
+def is_dsec_file(path: str | os.PathLike) -> bool:
+    """Whether ``path`` is a regular file that opens as HDF5 with DSEC's event layout (:func:`is_dsec_events`);
+    False for anything else, unreadable files and named pipes included (h5py's open would wait for a writer)."""
+    path = Path(path)
+    if not path.is_file():
+        return False
+    try:
+        with h5py.File(path, "r") as f:
+            return is_dsec_events(f)
+    except (OSError, ValueError):
+        return False
 
 
 class DsecEvents(LazyHdf5):

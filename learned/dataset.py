@@ -1,5 +1,6 @@
 """Training / evaluation samples of N consecutive events from MVSEC-format HDF5 files (real MVSEC or
-the simulator's), with the event volume built on the fly.
+the simulator's) or DSEC event files (``events.h5``: :func:`open_event_file`), with the event volume built on
+the fly.
 
 Sample indexing: file f with ``n_f`` events holds ``K_f = n_f // N`` samples; sample ``i`` of the
 dataset is sample ``k`` of the file it falls in (files in the order given), the events
@@ -49,10 +50,19 @@ from ._checks import image_size, is_count
 from .ops import offsets_from_sizes
 from .volume import event_volume
 
-__all__ = ["EventWindowDataset", "check_event_sample", "collate_event_windows"]
+__all__ = ["EventWindowDataset", "check_event_sample", "collate_event_windows", "open_event_file"]
 
 #: Events read from each data file as a dataset opens it (evenly spaced; the first and the last among them).
 SAMPLE_CHECK_EVENTS = 65
+
+
+def open_event_file(path: str | os.PathLike, camera: str = "left"):
+    """The lazy reader of a training file: a DSEC ``events.h5`` (:class:`cmax.dsec.DsecEvents`: one camera's file,
+    DSEC's 480 x 640 sensor; ``camera`` is not used) or an MVSEC-format file (:class:`cmax.mvsec.MvsecData` of
+    ``camera``)."""
+    from cmax.dsec import DsecEvents, is_dsec_file
+
+    return DsecEvents(path) if is_dsec_file(path) else MvsecData(path, camera)
 
 
 def check_event_sample(data: MvsecData, count: int = SAMPLE_CHECK_EVENTS) -> None:
@@ -72,8 +82,10 @@ def check_event_sample(data: MvsecData, count: int = SAMPLE_CHECK_EVENTS) -> Non
     for i in np.unique(np.linspace(0, n - 1, min(int(count), n)).round().astype(np.int64)).tolist():
         t = float(data.events(i, i + 1).t[0])  # (the row's values checked, the file and rows named)
         if previous is not None and t < previous[1]:
-            raise MvsecFormatError(f"{data.path}: davis/{data.camera}/events: not sorted by time: t[{previous[0]}] = "
-                                   f"{previous[1]!r} > t[{i}] = {t!r} (MVSEC files hold events in time order)")
+            key = f"davis/{data.camera}/events" if hasattr(data, "camera") else "events/t"  # (a DSEC file's)
+            raise MvsecFormatError(f"{data.path}: {key}: not sorted by time: t[{previous[0]}] = "
+                                   f"{previous[1]!r} > t[{i}] = {t!r} (MVSEC and DSEC files hold events in time "
+                                   "order)")
         previous = (i, t)
 
 
@@ -81,7 +93,8 @@ class EventWindowDataset(Dataset):
     """Samples of ``num_events`` consecutive events over MVSEC-format files (see the module docstring).
 
     Args:
-        files: one path or a sequence of ``<sequence>_data.hdf5`` paths.
+        files: one path or a sequence of ``<sequence>_data.hdf5`` paths (or DSEC ``events.h5`` files:
+            :func:`open_event_file`).
         num_events: N per sample (the paper: 30000 training, 15000 indoor evaluation).
         crop: (h, w) of the crop window (256 x 256 in the paper); must fit in every file's sensor.
         num_bins: B of the volume. seed: non-negative integer for every draw.
@@ -136,7 +149,7 @@ class EventWindowDataset(Dataset):
         for path in self.files:
             if not path.exists():
                 raise FileNotFoundError(f"EventWindowDataset: {path}: no such file")
-            data = MvsecData(path, camera)
+            data = open_event_file(path, camera)
             try:
                 n = data.num_events
                 size = data.sensor_size
@@ -189,7 +202,7 @@ class EventWindowDataset(Dataset):
             self._pid = pid
         r = self._readers.get(f)
         if r is None:
-            r = self._readers[f] = MvsecData(self.files[f], self.camera)
+            r = self._readers[f] = open_event_file(self.files[f], self.camera)
         return r
 
     def flips(self, index: int) -> tuple[bool, bool]:

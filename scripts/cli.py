@@ -73,7 +73,6 @@ import warnings
 from functools import partial
 from pathlib import Path
 
-import h5py
 import numpy as np
 
 from cmax import interrupts
@@ -917,17 +916,11 @@ def _open_input(args):
 
 
 def _is_dsec(path: Path) -> bool:
-    """Whether ``path`` opens as HDF5 with DSEC's event layout (anything else, unreadable files included, goes
-    to the MVSEC reader, whose errors name what is missing)."""
-    from cmax.dsec import is_dsec_events
+    """Whether ``path`` is a DSEC event file (:func:`cmax.dsec.is_dsec_file`; anything else, unreadable files
+    included, goes to the MVSEC reader, whose errors name what is missing)."""
+    from cmax.dsec import is_dsec_file
 
-    if not path.is_file():  # (a named pipe: h5py's open would wait for a writer; the MVSEC reader names it)
-        return False
-    try:
-        with h5py.File(path, "r") as f:
-            return is_dsec_events(f)
-    except (OSError, ValueError):
-        return False
+    return is_dsec_file(path)
 
 
 def _open_dsec(args, path: Path):
@@ -1480,7 +1473,7 @@ def _run_simulate(args) -> int:
 def _add_train(p: argparse.ArgumentParser) -> None:
     # action="extend": a repeated option adds its files (argparse's default kept the last only, silently)
     p.add_argument("--data", required=True, nargs="+", action="extend", metavar="FILE",
-                   help="MVSEC-format *_data.hdf5 file(s)")
+                   help="MVSEC-format *_data.hdf5 file(s); the flow network also takes DSEC events.h5 files")
     p.add_argument("--out", required=True, metavar="RUN_DIR", help="run folder (checkpoint.pt, metrics.csv)")
     p.add_argument("--config", default=None, metavar="cfg.toml",
                    help="TrainConfig fields (top level or a [train] table); default: the paper's defaults, or "

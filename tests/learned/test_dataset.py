@@ -234,3 +234,32 @@ def test_sizes_are_integers_not_truncated(sim_file):
             EventWindowDataset(sim_file, num_events=N, crop=CROP, num_bins=bad)
     ds = EventWindowDataset(sim_file, num_events=np.int64(N), crop=[np.int64(64), 96], num_bins=np.int32(5))
     assert (ds.num_events, ds.crop, ds.num_bins) == (N, CROP, 5)
+
+
+def test_a_dsec_event_file_gives_the_samples_of_the_same_events(sim_file, tmp_path, monkeypatch):
+    """A DSEC ``events.h5`` (``cmax convert --to dsec``) samples as the MVSEC file of the same events (their times
+    rounded to DSEC's microseconds), on DSEC's sensor size (here the simulator's, patched in); one training step on
+    it runs and writes its checkpoint."""
+    import cmax.dsec as dsec
+    from eval.export import export_dsec
+    from learned.dataset import open_event_file
+    from learned.train import TrainConfig, load_checkpoint, train
+
+    with MvsecData(sim_file) as data:
+        size = data.sensor_size
+    monkeypatch.setattr(dsec, "DSEC_SENSOR_SIZE", tuple(size))
+    h5 = export_dsec(sim_file, tmp_path / "events.h5")
+    assert isinstance(open_event_file(h5), dsec.DsecEvents) and isinstance(open_event_file(sim_file), MvsecData)
+    a = EventWindowDataset(sim_file, num_events=N, crop=CROP, num_bins=5, seed=3, random_crop=True, random_flip=True)
+    b = EventWindowDataset(h5, num_events=N, crop=CROP, num_bins=5, seed=3, random_crop=True, random_flip=True)
+    assert len(a) == len(b) > 2 and b.sensor_sizes == [tuple(size)]
+    for i in range(len(a)):
+        sa, sb = a[i], b[i]
+        for key in ("x", "y", "pol", "p", "crop_origin", "flipped"):
+            torch.testing.assert_close(sb[key], sa[key], rtol=0, atol=0)
+        assert sb["t0_s"] == pytest.approx(sa["t0_s"], abs=0.6e-6)
+        torch.testing.assert_close(sb["tau"], sa["tau"], rtol=0, atol=1e-3)
+        torch.testing.assert_close(sb["volume"], sa["volume"], rtol=0, atol=5e-3)
+    cfg = TrainConfig(num_events=N, crop=CROP, num_bins=5, batch_size=2, steps=1, checkpoint_every=1, seed=1)
+    train(cfg, h5, tmp_path / "run", progress=False)
+    assert load_checkpoint(tmp_path / "run" / "checkpoint.pt")["step"] == 1

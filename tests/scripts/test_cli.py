@@ -501,7 +501,7 @@ def _float32_npz(tmp_path):
         (lambda p: _mvsec(p)[0], ["--sensor-size", "260", "346"], "does not match the file's frames, 48x64"),
         (lambda p: _mvsec(p)[0], ["--camera", "right"], "camera 'right' absent"),
         (_no_frames, ["--sensor-size", "20", "20"], "davis/left/events: rows [0, "),
-        (lambda p: _mvsec(p)[0], ["--window-ms", "10"], "--window-ms applies to event files (.npz, .txt, DSEC events.h5)"),
+        (lambda p: _mvsec(p)[0], ["--window-ms", "10"], "--window-ms applies to event files (.npz, .txt, DSEC"),
     ],
 )
 def test_bad_input_one_line_status_2(tmp_path, capsys, make, extra, message):
