@@ -24,7 +24,9 @@ and maps the solver's dense outputs back to the raw grid, where the events, MVSE
   ``canvas_size``: :func:`eval.calibration.covering_canvas`, ``cmax solve --rectify-canvas covering``), on
   which ``q`` lies at ``q + offset``, and the periphery's fields are measured.
 
-Velocities (``w``, ``v``) are the camera's and need no change. For the stereo solver the right camera's
+Velocities (``w``, ``v``) stay those of the rectified frame the solver's camera has (``X_rect = R X_cam``); the
+evaluation turns them into the camera's own frame where the GT poses are of it (MVSEC's:
+:func:`eval.evaluate.result_rectification`). For the stereo solver the right camera's
 events are rectified too: :class:`RectifiedEventSource` wraps its event source.
 """
 

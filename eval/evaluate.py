@@ -887,16 +887,69 @@ def _evaluate_egomotion(inp: _Inputs, ks: list[int]) -> dict | None:
     if pts.size < 2:
         return None
     finite = checked_gt_poses(inp.gt_path, pts, poses)
-    return egomotion_scores([inp.window(k)[:2] for k in ks], ks, inp.pred.extras["angular_velocity_rad_per_s"],
-                            inp.pred.extras.get("linear_velocity"), pts, poses, finite)
+    rotation, note = pose_frame_rotation(inp.pred.attrs, inp.gt.pose_frame, str(inp.gt_path))
+    out = egomotion_scores([inp.window(k)[:2] for k in ks], ks, inp.pred.extras["angular_velocity_rad_per_s"],
+                           inp.pred.extras.get("linear_velocity"), pts, poses, finite, rotation)
+    if note:
+        out["frame_note"] = note
+    return out
 
 
-def egomotion_scores(spans, ks, w, v, pts: np.ndarray, poses: np.ndarray, finite: np.ndarray) -> dict:
+def pose_frame_rotation(attrs: dict, pose_frame: str, poses_name: str) -> tuple[np.ndarray | None, str]:
+    """(``frame_rotation`` for :func:`egomotion_scores`, a note saying what was done) for a result against poses of
+    ``pose_frame`` ("camera": MVSEC's and TUM files'; "rectified": the simulator's): a result on rectified events
+    scored against camera-frame poses is turned into the camera's frame by its calibration's rectification."""
+    if pose_frame != "camera" or not attrs.get("rectified_events"):
+        return None, ""
+    rotation, why = result_rectification(attrs)
+    if rotation is None:
+        return None, (f"the result was solved on rectified events and {poses_name}'s poses are of the camera's own "
+                      f"frame, but its calibration cannot be read ({why}): its motion is scored as it is, off by the "
+                      "rectification's rotation")
+    angle = float(np.degrees(np.arccos(np.clip((np.trace(rotation) - 1) / 2, -1.0, 1.0))))
+    return rotation, (f"the result's motion (of the rectified frame, --rectify) turned into the camera's own frame of "
+                      f"{poses_name}'s poses by its calibration's rectification_matrix ({angle:.2f} deg)")
+
+
+def result_rectification(attrs: dict, sensor_size=None) -> tuple[np.ndarray | None, str]:
+    """For a result solved on rectified events (its ``rectified_events`` attribute), the rotation ``R`` from its
+    camera's frame to the rectified one (``X_rect = R X_cam``: the ``rectification_matrix`` of the calibration it
+    names, ``calibration_file`` or ``calibration``, cam0, or cam1 for ``camera`` "right"; identity for an entry
+    without one, the monocular convention, and for an Event Camera Dataset calib.txt) and ""; ``(None, why)`` where
+    that calibration cannot be read; ``(None, "")`` for a result on raw pixels. Its velocities are of the
+    rectified frame, the frame the solver's rectified camera has."""
+    if not attrs.get("rectified_events"):
+        return None, ""
+    from eval.calibration import CalibrationError, find_camchain, is_calib_txt, read_camera
+
+    named = attrs.get("calibration_file") or attrs.get("calibration")
+    try:
+        if not named or not Path(str(named)).exists():
+            raise CalibrationError(f"{named or 'no calibration'} not found")
+        path = find_camchain(named)
+        if is_calib_txt(path):
+            return np.eye(3), ""
+        entry = read_camera(path, "cam1" if attrs.get("camera") == "right" else "cam0")
+    except CalibrationError as exc:
+        return None, str(exc)
+    r = entry.rectification_matrix
+    return (np.eye(3) if r is None else np.asarray(r, dtype=np.float64)), ""
+
+
+def egomotion_scores(spans, ks, w, v, pts: np.ndarray, poses: np.ndarray, finite: np.ndarray,
+                     frame_rotation: np.ndarray | None = None) -> dict:
     """ARRE / ARPE of windows ``ks`` (their ``(t0, t1)`` in ``spans``) of a result's angular velocities ``w`` (K, 3)
     and linear velocities ``v`` (K, 3, or None: a rotation result) against the GT camera poses ``poses``
     (``T_world_cam``, (P, 4, 4), at ``pts``; ``finite``: :func:`checked_gt_poses`). Windows beyond the poses, with
-    NaN predictions or no finite GT pose around them are not scored. Returns ``{"rotation": ...}`` or
-    ``{"egomotion": ..., "trajectory": ...}`` with ``"per_window"`` (the layout of ``metrics.json``)."""
+    NaN predictions or no finite GT pose around them are not scored. ``frame_rotation``: ``R`` with ``X_pred = R
+    X_gt`` where the velocities are of another frame than the poses (a result on rectified events against poses
+    of the camera's own frame: :func:`result_rectification`); each window's predicted motion is turned into the
+    poses' frame (``R^T rot R``, ``R^T t``) before it is scored. Returns ``{"rotation": ...}`` or ``{"egomotion":
+    ..., "trajectory": ...}`` with ``"per_window"`` (the layout of ``metrics.json``)."""
+    if frame_rotation is not None:
+        frame_rotation = np.asarray(frame_rotation, dtype=np.float64)
+        if frame_rotation.shape != (3, 3) or not np.allclose(frame_rotation @ frame_rotation.T, np.eye(3), atol=1e-6):
+            raise EvaluationError(f"frame_rotation must be a (3, 3) rotation, got {frame_rotation!r}")
     r_pred, r_gt, t_pred, t_gt, used, traj, t_used = [], [], [], [], [], [], []
     gt_step_m = []
     for (t0, t1), k in zip(spans, ks, strict=True):
@@ -912,6 +965,8 @@ def egomotion_scores(spans, ks, w, v, pts: np.ndarray, poses: np.ndarray, finite
         T0, T1 = pair
         rel = relative_pose(T0, T1)
         rot, step = twist_to_pose(wk, np.zeros(3) if vk is None else vk, t1 - t0)
+        if frame_rotation is not None:  # (the motion of the rectified frame, as the camera's own)
+            rot, step = frame_rotation.T @ rot @ frame_rotation, frame_rotation.T @ step
         r_pred.append(rot)
         r_gt.append(rel[:3, :3])
         used.append(k)
@@ -1087,6 +1142,10 @@ def _evaluate_extras_and_draw(inp: _Inputs, metrics: dict, records: list, by_k: 
         if e is None:
             _not_scored(metrics, f"the result's velocities are not scored: {inp.gt_path} holds no GT poses "
                                  "(davis/left/pose, two at least)")
+        elif e.get("frame_note"):
+            metrics.setdefault("notes", []).append(e["frame_note"])
+            if "turned into" not in e["frame_note"]:
+                warnings.warn(e["frame_note"], stacklevel=2)
         if e is not None and "egomotion" in e:
             metrics["egomotion"] = e["egomotion"]
             gt_xyz, est_xyz, ts = _trajectory(e["trajectory"], time_tol_s)

@@ -36,6 +36,7 @@ from .metrics import GT_ROTATION_TOL, MetricsError, _check_rotations
 
 __all__ = [
     "GT_PREFIX",
+    "POSE_FRAMES",
     "FlowDistSequence",
     "MvsecGT",
     "MvsecGTError",
@@ -100,8 +101,13 @@ def _check_poses(name: str, pose) -> np.ndarray:
     return pose
 
 
+#: ``pose_frame`` attribute values of the pose datasets (:attr:`MvsecGT.pose_frame`).
+POSE_FRAMES = ("camera", "rectified")
+
+
 def write_mvsec_gt(path, *, depth_image_rect, depth_image_rect_ts, pose, pose_ts, flow_dist, flow_dist_ts,
-                   odometry=None, odometry_ts=None, depth_image_raw=None, blended_image_rect=None) -> Path:
+                   odometry=None, odometry_ts=None, depth_image_raw=None, blended_image_rect=None,
+                   pose_frame: str | None = None) -> Path:
     """Write ``<seq>_gt.hdf5`` in MVSEC layout, atomically (temporary file in the folder + os.replace).
 
     Args:
@@ -114,6 +120,9 @@ def write_mvsec_gt(path, *, depth_image_rect, depth_image_rect_ts, pose, pose_ts
         odometry, odometry_ts: optional (P', 4, 4) and (P',), written together or not at all.
         depth_image_raw: optional (D, H, W), shares ``depth_image_rect_ts``.
         blended_image_rect: optional (D, H, W, 3) uint8, shares ``depth_image_rect_ts``.
+        pose_frame: optional ``"camera"`` or ``"rectified"``, written as the ``pose_frame`` attribute of ``pose``
+            and ``odometry``: the frame the poses are of, the camera's own or its rectified one (the simulator's;
+            MVSEC's files have no such attribute, and their poses are of the camera's own frame).
 
     Every ``*_ts`` must be finite and strictly increasing (a repeated time, which the evaluation refuses,
     is refused here, naming the key and the first step).
@@ -122,6 +131,8 @@ def write_mvsec_gt(path, *, depth_image_rect, depth_image_rect_ts, pose, pose_ts
         The path written.
     """
     path = Path(path)
+    if pose_frame is not None and pose_frame not in POSE_FRAMES:
+        raise MvsecGTError(f"pose_frame must be one of {POSE_FRAMES} or None, got {pose_frame!r}")
     depth = real_array("depth_image_rect", depth_image_rect, MvsecGTError, dtype=None)
     if depth.ndim != 3:
         raise MvsecGTError(f"depth_image_rect: expected shape (D, H, W), got {depth.shape}")
@@ -172,6 +183,8 @@ def write_mvsec_gt(path, *, depth_image_rect, depth_image_rect_ts, pose, pose_ts
                     group.create_dataset(key, data=arr, chunks=(1,) + arr.shape[1:], compression="lzf")
                 else:
                     group.create_dataset(key, data=arr)
+                if pose_frame is not None and key in ("pose", "odometry"):
+                    group[key].attrs["pose_frame"] = pose_frame
     return path
 
 
@@ -282,6 +295,18 @@ class MvsecGT:
     @property
     def odometry_ts(self) -> np.ndarray:
         return self._ts("odometry_ts", "odometry")
+
+    @property
+    def pose_frame(self) -> str:
+        """The frame ``pose`` is of: its ``pose_frame`` attribute (``"rectified"``: the rectified camera's, as the
+        simulator writes), else ``"camera"``: the camera's own frame (MVSEC's files, which state none: their
+        poses are of the left DAVIS, the maintainers say, not of its rectified frame)."""
+        value = self._dataset("pose").attrs.get("pose_frame", "camera")
+        value = value.decode() if isinstance(value, bytes) else str(value)
+        if value not in POSE_FRAMES:
+            raise MvsecGTError(f"{self.path}: {GT_PREFIX}/pose: pose_frame attribute {value!r} is none of "
+                               f"{POSE_FRAMES}")
+        return value
 
     def odometry(self) -> np.ndarray:
         """(P', 4, 4) float64 ``T_world_cam`` from LOAM odometry (locally consistent)."""

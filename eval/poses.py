@@ -15,6 +15,7 @@ direction, on the ``ok`` windows that lie inside the poses' time span.
 from __future__ import annotations
 
 import os
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +24,7 @@ from cmax._text import read_timed_rows
 from cmax.atomic import write_text_atomic
 from cmax.result_file import read_result
 
-from .evaluate import EvaluationError, checked_gt_poses, egomotion_scores
+from .evaluate import EvaluationError, checked_gt_poses, egomotion_scores, pose_frame_rotation
 
 __all__ = ["QUATERNION_NORM_TOL", "evaluate_poses", "read_tum_poses"]
 
@@ -75,8 +76,14 @@ def evaluate_poses(pred_path: str | os.PathLike, poses_path: str | os.PathLike,
         raise EvaluationError(f"{poses_path}: its poses span {float(pts[0])!r} to {float(pts[-1])!r} s, and none "
                               f"of the {len(ks)} ok windows of {pred_path} ({spans[0][0]!r} to {spans[-1][1]!r} s) "
                               f"lies inside: {why}")  # (float: numpy's repr)
-    scores = egomotion_scores(spans, ks, w, pred.extras.get("linear_velocity"), pts, poses, finite)
+    # (TUM poses are of the camera's own frame: a result on rectified events is turned into it)
+    rotation, note = pose_frame_rotation(pred.attrs, "camera", str(poses_path))
+    scores = egomotion_scores(spans, ks, w, pred.extras.get("linear_velocity"), pts, poses, finite, rotation)
     scores.pop("trajectory", None)
+    if note:
+        scores["notes"] = [note]
+        if rotation is None:
+            warnings.warn(note, stacklevel=2)
     out_dict = {"pred": str(pred_path), "poses": str(poses_path), "n_windows": len(pred), "n_windows_ok": len(ks),
                 **{k: v for k, v in scores.items() if k != "per_window"},
                 "per_window": {str(k): v for k, v in scores.get("per_window", {}).items()}}

@@ -26,6 +26,7 @@ does both for a GT file and a ``{label: result file}`` mapping.
 from __future__ import annotations
 
 import os
+import warnings
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -59,7 +60,7 @@ def trajectory_from_result(result_path: str | os.PathLike, gt_path: str | os.Pat
             the GT poses' time range; with ``check_names``, a GT file named for another sequence than the
             result's ``source_file`` (as ``cmax evaluate`` checks).
     """
-    from eval.evaluate import checked_gt_poses, gt_pose_pair, sequence_name_mismatch
+    from eval.evaluate import checked_gt_poses, gt_pose_pair, pose_frame_rotation, sequence_name_mismatch
 
     if scale not in _SCALES:
         raise ValueError(f"scale must be one of {_SCALES}, got {scale!r}")
@@ -79,7 +80,11 @@ def trajectory_from_result(result_path: str | os.PathLike, gt_path: str | os.Pat
     with MvsecGT(gt_path) as gt:  # (the poses are all it reads: the file is closed again)
         if not gt.has("pose"):
             raise ValueError(f"{gt_path}: davis/left/pose: missing key (the GT trajectory)")
-        pts, poses = gt.pose_ts, gt.poses()
+        pts, poses, frame = gt.pose_ts, gt.poses(), gt.pose_frame
+    # (a result on rectified events against poses of the camera's own frame: its steps turned into that frame)
+    rot, note = pose_frame_rotation(res.attrs, frame, str(gt_path))
+    if note and rot is None:
+        warnings.warn(note, stacklevel=2)
     if pts.size < 2:
         raise ValueError(f"{gt_path}: davis/left/pose holds {pts.size} poses (the GT trajectory needs two at least)")
     finite = checked_gt_poses(gt_path, pts, poses)
@@ -107,6 +112,8 @@ def trajectory_from_result(result_path: str | os.PathLike, gt_path: str | os.Pat
             ts.append(t0)
         step = np.eye(4)
         step[:3, :3], t = twist_to_pose(w_k, v_k, t1 - t0)
+        if rot is not None:
+            step[:3, :3], t = rot.T @ step[:3, :3] @ rot, rot.T @ t
         if scale == "gt":
             n = np.linalg.norm(t)
             t = t / n * np.linalg.norm(relative_pose(T0, T1)[:3, 3]) if n > 0 else np.zeros(3)

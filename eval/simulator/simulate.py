@@ -702,7 +702,8 @@ def _write_result_files(result: SimResult, out: Path, name: str) -> dict:
     gt_path = write_mvsec_gt(out / f"{name}_gt.hdf5", depth_image_rect=result.depth,
                              depth_image_rect_ts=result.gt_ts, pose=result.pose, pose_ts=result.gt_ts,
                              flow_dist=result.flow_dist, flow_dist_ts=result.gt_ts,
-                             odometry=result.pose, odometry_ts=result.gt_ts, depth_image_raw=result.depth_raw)
+                             odometry=result.pose, odometry_ts=result.gt_ts, depth_image_raw=result.depth_raw,
+                             pose_frame="rectified")
     calib_dir = out / f"{name}_calib"
     camchain = write_camchain(calib_dir / f"camchain-imucam-{name}.yaml", _calibration(result.rig, result.lenses))
     imu_file = calib_dir / f"imu-{name}.yaml"

@@ -575,6 +575,45 @@ def body_velocities(windows):
     return np.stack([tw[0] for tw in twists]), np.stack([tw[1] for tw in twists])
 
 
+def test_a_rectified_result_is_scored_in_the_frame_of_the_gt_poses(seq, tmp_path):
+    """A result solved on rectified events holds the rectified frame's velocities (``R w``, ``R v``): against GT
+    poses of the camera's own frame (MVSEC's: no ``pose_frame`` attribute) it is turned back by its calibration's
+    rectification and scores 0, with a note; against poses of the rectified frame (the simulator's
+    ``pose_frame = "rectified"``) it is scored as it is."""
+    import h5py
+
+    from eval.calibration import MVSEC_INDOOR_FLYING_STEREO, write_camchain
+    from eval.mvsec_gt import MvsecGT, MvsecGTError
+
+    R = np.asarray(MVSEC_INDOOR_FLYING_STEREO.left.rectification_matrix)
+    yaml = write_camchain(tmp_path / "camchain-indoor.yaml", MVSEC_INDOOR_FLYING_STEREO)
+    with MvsecData(seq["data"]) as d:
+        windows = d.frame_windows(1)
+    w, v = body_velocities(windows)
+    attrs = {"rectified_events": True, "calibration_file": str(yaml)}
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V, attrs=attrs,
+                     extras={"angular_velocity_rad_per_s": w @ R.T, "linear_velocity": v @ R.T})
+    with MvsecGT(seq["gt"]) as gt:
+        assert gt.pose_frame == "camera"
+    m = run(seq, pred, tmp_path / "out")
+    assert m["egomotion"]["arre_rad"] < 1e-6 and m["egomotion"]["arpe_deg"] < 1e-4, m["egomotion"]
+    assert any("rectification_matrix (0.94 deg)" in n for n in m["notes"])
+    from eval.trajectory import trajectory_from_result
+
+    gt_xyz, est_xyz, _ = trajectory_from_result(pred, seq["gt"], check_names=False)  # (turned the same way)
+    np.testing.assert_allclose(est_xyz, gt_xyz, rtol=0, atol=1e-9)
+    with h5py.File(seq["gt"], "r+") as f:
+        f["davis/left/pose"].attrs["pose_frame"] = "rectified"
+    with MvsecGT(seq["gt"]) as gt:
+        assert gt.pose_frame == "rectified"
+    m = run(seq, pred, tmp_path / "out2")
+    assert m["egomotion"]["arpe_deg"] > 0.1 and not any("rectification" in n for n in m.get("notes", []))
+    with h5py.File(seq["gt"], "r+") as f:
+        f["davis/left/pose"].attrs["pose_frame"] = "sideways"
+    with pytest.raises(MvsecGTError, match="pose_frame attribute 'sideways'"):
+        _ = MvsecGT(seq["gt"]).pose_frame
+
+
 def test_egomotion_hook(seq, tmp_path):
     with MvsecData(seq["data"]) as d:
         windows = d.frame_windows(1)

@@ -135,3 +135,46 @@ def test_poses_inside_the_windows_are_not_another_clock(tmp_path):
                                    f"windows of {pred} (10.0 to 10.3 s) lies inside: {n} of them reach into the "
                                    "poses' span, but a window is scored only where the poses cover it from its "
                                    "start to its end")
+
+
+def test_a_result_on_rectified_events_is_turned_into_the_cameras_frame(tmp_path):
+    """A result solved with --rectify holds the rectified frame's twist, ``R w`` and ``R v`` (``X_rect = R X_cam``,
+    MVSEC indoor_flying's left rectification, 0.94 deg): against the camera-frame poses it scores 0 once turned
+    back by the calibration it names, and about the rectification's angle in direction when not (no calibration
+    found: a warning and a note)."""
+    from eval.calibration import MVSEC_INDOOR_FLYING_STEREO, write_camchain
+    from eval.evaluate import egomotion_scores, result_rectification
+
+    R = np.asarray(MVSEC_INDOOR_FLYING_STEREO.left.rectification_matrix)
+    yaml = write_camchain(tmp_path / "camchain-indoor.yaml", MVSEC_INDOOR_FLYING_STEREO)
+    w, v = np.array([0.3, -0.2, 0.5]), np.array([0.2, 0.1, 1.0])
+    ts = 100.0 + 0.05 * np.arange(8)
+    poses = np.array([expm((t - ts[0]) * _twist(w, v)) for t in ts])
+    gt_txt = tmp_path / "groundtruth.txt"
+    _write_tum(gt_txt, ts, poses)
+    k = ts.size - 1
+
+    def result(name, attrs):
+        path = tmp_path / name
+        extras = {"angular_velocity_rad_per_s": np.tile(R @ w, (k, 1)), "linear_velocity": np.tile(R @ v, (k, 1))}
+        write_result(path, SolveResult(ts[:-1], ts[1:], np.zeros((k, 2, 2, 2), np.float32), np.ones(k),
+                                       np.full(k, 0.5), np.zeros(k), np.zeros(k, np.int64), np.full(k, 100, np.int64),
+                                       ("ok",) * k, (2, 2), extras=extras, attrs={"method": "egomotion", **attrs}))
+        return path
+
+    rect = result("rect.h5", {"rectified_events": True, "calibration_file": str(yaml)})
+    rot, why = result_rectification({"rectified_events": True, "calibration_file": str(yaml)})
+    np.testing.assert_array_equal(rot, R)
+    assert why == ""
+    m = evaluate_poses(rect, gt_txt)
+    assert m["egomotion"]["arre_rad"] < 1e-7 and m["egomotion"]["arpe_deg"] < 1e-5, m["egomotion"]
+    assert "rectification_matrix (0.94 deg)" in m["notes"][0]
+    # the same velocities taken as the camera's own: off by the rectification
+    raw = evaluate_poses(result("raw.h5", {}), gt_txt)
+    assert "notes" not in raw and 0.1 < raw["egomotion"]["arpe_deg"] < 0.95  # (0.21: v is near R's axis)
+    lost = result("lost.h5", {"rectified_events": True, "calibration_file": str(tmp_path / "gone.yaml")})
+    with pytest.warns(UserWarning, match="its calibration cannot be read"):
+        m = evaluate_poses(lost, gt_txt)
+    assert m["egomotion"]["arpe_deg"] == pytest.approx(raw["egomotion"]["arpe_deg"])
+    with pytest.raises(EvaluationError, match="frame_rotation must be a"):
+        egomotion_scores([(0.0, 1.0)], [0], np.zeros((1, 3)), None, ts, poses, np.ones(ts.size, bool), 2 * R)

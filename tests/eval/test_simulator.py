@@ -259,6 +259,7 @@ def test_write_and_read_back(tmp_path, monkeypatch):
         assert np.array_equal(g.depth(1), mem.depth[1], equal_nan=True)
         assert np.array_equal(g.poses(), mem.pose) and np.array_equal(g.odometry(), mem.pose)
         assert np.array_equal(g.pose_ts, mem.gt_ts) and np.array_equal(g.depth_ts, mem.gt_ts)
+        assert g.pose_frame == "rectified"  # (the rectified left camera's poses: eval.simulator.lens)
     stereo = read_camchain(paths["camchain"])
     cam = cfg.camera
     assert stereo.left.rectified_intrinsics == pytest.approx((cam.f, cam.f, cam.cx, cam.cy))
