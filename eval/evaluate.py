@@ -1256,6 +1256,10 @@ def evaluate_flow(data_path, gt_path, pred_path, dt: int, protocol: str | FlowPr
         except ProtocolError as exc:
             raise EvaluationError(f"protocol {protocol.name!r}: {exc}") from exc
         _warn_outside_flow_region(inp.pred.attrs, region, protocol.name, inp.pred_path)
+        if inp.pred.attrs.get("flow_grid") == "rectified":  # (cmax solve --rectify-map: DSEC's grid)
+            warnings.warn(f"{inp.pred_path}: its flow is on the rectified image (--rectify-map), MVSEC's GT flow "
+                          "on the raw pixel grid: they differ by the lens's distortion (for DSEC's GT: cmax "
+                          "evaluate-dsec-flow)", stacklevel=2)
         sec = None
         sec_info = None
         if section == "auto" and sequence in EVALUATED_SECTIONS:

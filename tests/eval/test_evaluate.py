@@ -614,6 +614,12 @@ def test_a_rectified_result_is_scored_in_the_frame_of_the_gt_poses(seq, tmp_path
         _ = MvsecGT(seq["gt"]).pose_frame
 
 
+def test_a_flow_on_the_rectified_grid_is_warned_of(seq, tmp_path):
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V, attrs={"flow_grid": "rectified"})
+    with pytest.warns(UserWarning, match="its flow is on the rectified image"):
+        run(seq, pred, tmp_path / "out")
+
+
 def test_egomotion_hook(seq, tmp_path):
     with MvsecData(seq["data"]) as d:
         windows = d.frame_windows(1)
