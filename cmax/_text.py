@@ -7,13 +7,32 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["line_tokens", "read_timed_rows"]
+__all__ = ["line_tokens", "read_timed_rows", "token_lines"]
 
 
 def line_tokens(line: str) -> list[str]:
     """The values of one line of the text layouts read here (events, IMU samples, poses, calib.txt): separated by
     whitespace or commas, ``#`` starting a comment."""
     return line.split("#", 1)[0].replace(",", " ").split()
+
+
+def token_lines(path: str | os.PathLike, error: type[Exception]) -> list[tuple[int, list[str], str]]:
+    """``(line number, values, line)`` of each line of a text file that holds values (:func:`line_tokens`; a UTF-8
+    byte-order mark, which some Windows editors write, skipped). ``error`` naming the file where the path is not a
+    regular file (a folder, a named pipe: reading one waits for a writer, for ever) or cannot be read."""
+    path = Path(path)
+    if path.exists() and not path.is_file():
+        raise error(f"{path}: not a regular file")
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise error(f"{path}: cannot read ({exc})") from exc
+    out = []
+    for number, line in enumerate(text.splitlines(), start=1):
+        tokens = line_tokens(line)
+        if tokens:
+            out.append((number, tokens, line))
+    return out
 
 
 def read_timed_rows(path: str | os.PathLike, layout: str, what: str, error: type[Exception],
@@ -27,17 +46,8 @@ def read_timed_rows(path: str | os.PathLike, layout: str, what: str, error: type
     read."""
     path = Path(path)
     n = len(layout.split())
-    if path.exists() and not path.is_file():  # (a named pipe: reading it waits for a writer, for ever)
-        raise error(f"{path}: not a regular file")
-    try:  # (a UTF-8 byte-order mark, which some Windows editors write, skipped: as in event text files)
-        text = path.read_text(encoding="utf-8-sig")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise error(f"{path}: cannot read ({exc})") from exc
     rows, lines = [], []
-    for number, line in enumerate(text.splitlines(), start=1):
-        tokens = line_tokens(line)
-        if not tokens:
-            continue
+    for number, tokens, line in token_lines(path, error):
         if len(tokens) != n:
             raise error(f"{path}: line {number}: expected one {what} '{layout}' ({n} values), got {len(tokens)}: "
                         f"{line.strip()[:80]!r}")

@@ -30,7 +30,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from ._text import line_tokens
+from ._text import token_lines
 from .events import Events, EventsError, _number, _sensor_size, from_arrays, time_windows
 from .mvsec import LazyHdf5
 
@@ -277,17 +277,8 @@ def read_window_spans(path: str | os.PathLike) -> WindowSpans:
     are not whole numbers (or beyond 64 bits, or a negative file_index), a window does not end after it starts,
     the lines mix the two layouts, or there is no window."""
     path = Path(path)
-    if path.exists() and not path.is_file():  # (a named pipe: reading it waits for a writer, for ever)
-        raise DsecFormatError(f"{path}: not a regular file")
-    try:
-        text = path.read_text(encoding="utf-8-sig")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise DsecFormatError(f"{path}: cannot read ({exc})") from exc
     rows, lines = [], []
-    for number, line in enumerate(text.splitlines(), start=1):
-        tokens = line_tokens(line)
-        if not tokens:
-            continue
+    for number, tokens, line in token_lines(path, DsecFormatError):
         if len(tokens) not in (2, 3) or (rows and len(tokens) != len(rows[0])):
             want = f"{len(rows[0])} values, as the lines before" if rows else "2 or 3 values"
             raise DsecFormatError(f"{path}: line {number}: expected 'from_timestamp_us, to_timestamp_us[, "
