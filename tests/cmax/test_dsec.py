@@ -224,11 +224,8 @@ def test_read_rectify_map(tmp_path):
 @pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="named pipes")
 def test_read_rectify_map_names_a_named_pipe(tmp_path):
     """``cmax solve --rectify-map PIPE``: h5py's open waited for a writer for ever (hence a process of its own here)."""
-    from tests._proc import run_python
+    from tests._proc import reader_error_on
 
     pipe = tmp_path / "rectify_map.h5"
     os.mkfifo(pipe)
-    code = (f"from cmax.dsec import read_rectify_map\ntry:\n    read_rectify_map({str(pipe)!r})\n"
-            "except ValueError as exc:\n    print(exc)")
-    done = run_python(code, "read_rectify_map on a named pipe")
-    assert done.returncode == 0 and done.stdout == f"{pipe}: not a regular file\n", done.stderr
+    assert reader_error_on(pipe, "cmax.dsec", "read_rectify_map") == f"{pipe}: not a regular file\n"

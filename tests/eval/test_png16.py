@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from eval.png16 import PngError, decode_png, encode_png, read_png, write_png
-from tests._proc import run_python
+from tests._proc import reader_error_on
 
 SIG = b"\x89PNG\r\n\x1a\n"
 COLOUR_TYPE = {1: 0, 2: 4, 3: 2, 4: 6}
@@ -425,10 +425,7 @@ def test_a_named_pipe_or_a_folder_is_named_not_read(tmp_path):
     own here); it and a folder are named as not regular files."""
     pipe = tmp_path / "000000.png"
     os.mkfifo(pipe)
-    code = (f"from eval.png16 import read_png\ntry:\n    read_png({str(pipe)!r})\n"
-            "except ValueError as exc:\n    print(exc)")
-    done = run_python(code, "read_png on a named pipe")
-    assert done.returncode == 0 and done.stdout == f"{pipe}: not a regular file\n", done.stderr
+    assert reader_error_on(pipe, "eval.png16", "read_png") == f"{pipe}: not a regular file\n"
     (tmp_path / "d.png").mkdir()
     with pytest.raises(PngError, match="d.png: not a regular file"):
         read_png(tmp_path / "d.png")
