@@ -62,7 +62,7 @@ from .events import Events, check_events, check_window, distinct_pixels
 from .fused_bfgs import minimize_linear_field
 from .gyro import NO_GYRO
 from .motion_models import DenseRigidBasis, RigidField, RotationField, rotation_basis
-from .patch_flow import PatchFlowConfig, PatchFlowSolver, _blas_controller
+from .patch_flow import _UPPER_BOUNDS, PatchFlowConfig, PatchFlowSolver, _blas_controller
 from .patch_model import PatchGrid
 from .patch_scores import affine_patch_scores, patch_scores
 from .rigid_fit import fit_rigid_to_flow, sphere_directions
@@ -212,6 +212,17 @@ class EgomotionConfig:
             raise ValueError(f"min_events must be >= 0, got {self.min_events}")
         if self.warm_chain < 0:
             raise ValueError(f"warm_chain must be >= 0 (0: off), got {self.warm_chain}")
+        # the fields the solvers pass on to a PatchFlowConfig (the rotation levels' canvas, the flow start's patches
+        # and dither) held to its bounds here: past them its ValueError came when the solver was made (a traceback
+        # of cmax solve --set canvas_margin_px=3000) or at every window (init_patch_size, a negative dither_seed)
+        for name, bound_of in (("canvas_margin_px", "canvas_margin_px"), ("init_patch_size", "patch_size"),
+                               ("dither_seed", "dither_seed")):
+            bound, why = _UPPER_BOUNDS[bound_of]
+            if getattr(self, name) > bound:
+                raise ValueError(f"EgomotionConfig.{name} must be at most {bound} ({why}), got "
+                                 f"{getattr(self, name)!r}")
+        if self.dither_seed < 0:
+            raise ValueError(f"EgomotionConfig.dither_seed must be an integer >= 0, got {self.dither_seed!r}")
 
     def to_attrs(self) -> dict:
         """Flat dict of plain values, for HDF5 attributes."""

@@ -451,3 +451,19 @@ def test_warm_start_solves_from_the_previous_answer_and_keeps_the_lower_objectiv
         np.testing.assert_array_equal(r.linear_velocity, again.linear_velocity)
     with pytest.raises(ValueError, match="warm_chain must be >= 0"):
         EgomotionConfig(warm_chain=-1)
+
+
+def test_config_holds_the_fields_it_passes_to_patch_flow_to_its_bounds():
+    """canvas_margin_px, init_patch_size and dither_seed go on to a PatchFlowConfig (the rotation levels', the flow
+    start's): past its bounds that one's ValueError came when the solver was made (a traceback of cmax solve
+    --method rotation --set canvas_margin_px=3000) or at every window; now when the EgomotionConfig is made."""
+    for kw, message in (({"canvas_margin_px": 2049}, r"EgomotionConfig.canvas_margin_px must be at most 2048"),
+                        ({"init_patch_size": 65537}, r"EgomotionConfig.init_patch_size must be at most 65536"),
+                        ({"dither_seed": -1}, r"EgomotionConfig.dither_seed must be an integer >= 0, got -1"),
+                        ({"dither_seed": 2 ** 63}, r"EgomotionConfig.dither_seed must be at most")):
+        with pytest.raises(ValueError, match=message):
+            EgomotionConfig(**kw)
+    c = EgomotionConfig(canvas_margin_px=2048, init_patch_size=65536, dither_seed=2 ** 63 - 1)
+    PatchFlowConfig(canvas_margin_px=c.canvas_margin_px, patch_size=c.init_patch_size, dither_seed=c.dither_seed)
+    cam = PinholeCamera(fx=40.0, fy=40.0, cx=20.0, cy=15.0, sensor_size=(30, 40))
+    RotationSolver(cam, EgomotionConfig(canvas_margin_px=2048))  # (the bound itself: the solver is made)
