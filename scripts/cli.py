@@ -359,7 +359,10 @@ def _solver_config(args):
     if args.warm_start is not None:  # (before the patch method's return: it refuses --warm-start too)
         _check_warm_chain(args, int(args.warm_start), "--warm-start")
     if args.method == "patch":
-        config = PatchFlowConfig() if args.patch_size is None else PatchFlowConfig(patch_size=int(args.patch_size))
+        try:  # (past PatchFlowConfig's bound, 65536 px, its ValueError was a traceback: the sensor is checked later)
+            config = PatchFlowConfig() if args.patch_size is None else PatchFlowConfig(patch_size=int(args.patch_size))
+        except ValueError as exc:
+            raise CliError(f"--patch-size {args.patch_size}: {exc}") from exc
         return _with_settings(config, args.settings)
     from cmax.egomotion import EgomotionConfig
 

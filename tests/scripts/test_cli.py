@@ -452,6 +452,12 @@ def _float32_npz(tmp_path):
         (_float32_npz, [], "f32.npz: t: times stored as float32 are 128 s apart at t = 1.5e+09; store them as "
                            "float64 seconds or integer microseconds (the windows' event timing is lost)"),
         (lambda p: _npz(p), ["--patch-size", "1000"], "--patch-size 1000 is larger than the 48 x 64 sensor"),
+        # (past PatchFlowConfig's bounds: its ValueError was a traceback, of the solver's construction for the
+        # rotation solve's canvas)
+        (lambda p: _npz(p), ["--patch-size", "70000"], "--patch-size 70000: PatchFlowConfig.patch_size must be at most "
+                                                       "65536"),
+        (lambda p: _npz(p), ["--method", "rotation", "--set", "canvas_margin_px=3000"],
+         "--set: EgomotionConfig.canvas_margin_px must be at most 2048"),
         (_ns_npz, [], "ns.npz: t: times up to 1.6e+18, read as us (the unit assumed for integers), reach 1.6e+12 s, "
                       "50,701 years after 1970: they are in another unit; as ns they reach 1.6e+09 s (the year "
                       "2021): give the unit (time_unit='ns'; cmax solve --time-unit ns)"),
