@@ -30,6 +30,7 @@ mean of the per-window figures). Which of the two DSEC's own evaluation server u
 from __future__ import annotations
 
 import json
+import math
 import os
 import warnings
 from pathlib import Path
@@ -174,6 +175,26 @@ def _rectified_result(pred, pred_path) -> None:
                       "scored off by the lens's distortion", stacklevel=3)
 
 
+def _cropped_result(pred, pred_path) -> None:
+    """Warn where the result's flow covers only part of the image, its ``flow_region`` (``cmax predict``'s central
+    crop, zero outside it: ``flow_outside_region = "zero"``): the GT's pixels outside it are scored (and a
+    submission written) as zero flow, as ``cmax evaluate`` warns on MVSEC. A ``flow_region`` that is not four
+    numbers is a :class:`DsecFlowError`."""
+    box = pred.attrs.get("flow_region")
+    if box is None or pred.attrs.get("flow_outside_region") != "zero":
+        return
+    values = list(np.ravel(box)) if isinstance(box, (list, tuple, np.ndarray)) else []
+    if len(values) != 4 or not all(isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)
+                                   and math.isfinite(v) for v in values):
+        raise DsecFlowError(f"{pred_path}: attribute flow_region is {box!r}, not four numbers (x0, y0, w, h)")
+    x0, y0, w, h = (int(v) for v in values)
+    big_h, big_w = (int(v) for v in pred.sensor_size)
+    if x0 > 0 or y0 > 0 or x0 + w < big_w or y0 + h < big_h:
+        warnings.warn(f"{pred_path}: the flow covers only its flow_region (x0, y0, w, h) = ({x0}, {y0}, {w}, {h}) of "
+                      f"the {big_h} x {big_w} image, zero outside it (cmax predict's central crop): the GT's pixels "
+                      "there count as zero flow; predict with --full-sensor", stacklevel=3)
+
+
 def evaluate_dsec_flow(pred_path: str | os.PathLike, gt: str | os.PathLike, out: str | os.PathLike | None = None,
                        ok_only: bool = False, figures_dir: str | os.PathLike | None = None,
                        figure_count: int = 6) -> dict:
@@ -188,6 +209,7 @@ def evaluate_dsec_flow(pred_path: str | os.PathLike, gt: str | os.PathLike, out:
     files, spans = find_flow_gt(gt)
     pred = read_result(pred_path, load_flow=False)
     _rectified_result(pred, pred_path)
+    _cropped_result(pred, pred_path)
     index = _result_windows(pred)
     matched = [(i, _matching_window(index, int(a), int(b))) for i, (a, b) in enumerate(zip(spans.from_us, spans.to_us,
                                                                                           strict=True))]
@@ -273,6 +295,7 @@ def write_submission(pred_path: str | os.PathLike, windows: str | os.PathLike, o
                             f"{spans.lines[i]}: each window is written to its own <file_index>.png")
     pred = read_result(pred_path, load_flow=False)
     _rectified_result(pred, pred_path)
+    _cropped_result(pred, pred_path)
     index = _result_windows(pred)
     ks = [_matching_window(index, int(a), int(b)) for a, b in zip(spans.from_us, spans.to_us, strict=True)]
     lacking = [j for j, k in enumerate(ks) if k is None]

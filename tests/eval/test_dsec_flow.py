@@ -4,6 +4,7 @@ the submission folder."""
 from __future__ import annotations
 
 import math
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -98,8 +99,9 @@ def _gt_folder(tmp_path, flows, valids, spans):
     return root
 
 
-def _result(path, spans_us, flows_px_per_s, statuses=None, grid="rectified"):
+def _result(path, spans_us, flows_px_per_s, statuses=None, grid="rectified", more=None):
     attrs = {"method": "patch_flow", "flow_grid": grid} if grid else {"method": "patch_flow"}
+    attrs.update(more or {})
     with ResultWriter(path, len(spans_us), (H, W), attrs, {}) as w:
         for k, ((a, b), f) in enumerate(zip(spans_us, flows_px_per_s, strict=True)):
             status = "ok" if statuses is None else statuses[k]
@@ -242,3 +244,31 @@ def test_submission_refuses_a_folder_holding_other_pngs(tmp_path):
     (sub / "000002.png").write_bytes(b"an earlier run's")
     assert len(write_submission(pred, csv, sub)["written"]) == 4
     np.testing.assert_allclose(read_flow_png(sub / "000002.png")[0], preds[1], rtol=0, atol=0.5 / 128 + 1e-4)
+
+
+def test_a_result_cropped_to_its_flow_region_is_warned_about(tmp_path):
+    """``cmax predict``'s default central crop (``flow_outside_region = "zero"``) scores, and submits, the GT's pixels
+    outside its ``flow_region`` as zero flow: said, as ``cmax evaluate`` says it on MVSEC; not for the whole image
+    (``--full-sensor``)."""
+    spans, gts, valids, preds, rates = _case(tmp_path, seed=6)
+    gt = _gt_folder(tmp_path, gts, valids, spans)
+    csv = tmp_path / "seq.csv"
+    csv.write_text("".join(f"{a}, {b}, {i}\n" for i, (a, b) in enumerate(spans)))
+    for name, box, zero, warned in (("crop", [2, 1, 4, 3], "zero", True), ("full", [0, 0, W, H], "none", False),
+                                    ("whole", [0, 0, W, H], "zero", False)):
+        pred = _result(tmp_path / f"{name}.h5", spans, rates,
+                       more={"flow_region": box, "flow_outside_region": zero})
+        for run in (lambda p=pred: evaluate_dsec_flow(p, gt),
+                    lambda p=pred, n=name: write_submission(p, csv, tmp_path / f"sub_{n}")):
+            if warned:
+                with pytest.warns(UserWarning, match=r"covers only its flow_region \(x0, y0, w, h\) = \(2, 1, 4, 3\) "
+                                                     rf"of the {H} x {W} image, zero outside it"):
+                    run()
+            else:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("error")
+                    run()
+    pred = _result(tmp_path / "bad.h5", spans, rates,
+                   more={"flow_region": "everywhere", "flow_outside_region": "zero"})
+    with pytest.raises(DsecFlowError, match="attribute flow_region is 'everywhere', not four numbers"):
+        evaluate_dsec_flow(pred, gt)
