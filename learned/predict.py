@@ -206,6 +206,7 @@ def _flow_records(model, data, count: int, r: _Region, bins: int, device, centre
         extras = {"input_t0_s": np.nan, "input_t1_s": np.nan, "input_num_events": i1 - i0}
         if ev is not None and transform is not None:
             ev = transform(ev)
+            extras["input_num_events"] = len(ev)  # (the network's input: the events the rectification kept)
             if len(ev) < 2:
                 ev, status = None, "too_few_events"
         if ev is not None:

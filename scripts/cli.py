@@ -1706,6 +1706,9 @@ def _predict_event_file(args) -> int:
                               progress=not args.no_progress)
     except (CheckpointError, ValueError) as exc:
         raise CliError(str(exc)) from exc
+    finally:
+        if hasattr(source, "close"):  # (a DSEC file's reader)
+            source.close()
     s = summarize(read_result(path, load_flow=False))
     print(f"cmax predict: {s['windows']} windows (ok {s['ok']}, flagged {s['flagged']}) -> {path}")
     return 0
