@@ -44,7 +44,8 @@ from cmax.result_file import read_result, read_window_flow
 from .png16 import PngError, read_png, write_png
 
 __all__ = ["FLOW_OFFSET", "FLOW_SCALE", "DsecFlowError", "decode_flow_png", "encode_flow_png", "evaluate_dsec_flow",
-           "find_flow_gt", "flow_errors", "read_flow_png", "write_flow_png", "write_submission"]
+           "find_flow_gt", "flow_errors", "read_flow_png", "sequence_of_flow_gt", "write_flow_png",
+           "write_submission"]
 
 #: DSEC's flow PNG encoding: ``value = flow_px * FLOW_SCALE + FLOW_OFFSET``.
 FLOW_SCALE = 128.0
@@ -195,9 +196,20 @@ def _cropped_result(pred, pred_path) -> None:
                       "there count as zero flow; predict with --full-sensor", stacklevel=3)
 
 
+def sequence_of_flow_gt(timestamps: Path) -> str:
+    """The sequence a GT's ``forward_timestamps.txt`` belongs to, by DSEC's layout
+    (``train_optical_flow/<sequence>/flow/``) or ``cmax convert``'s (``<sequence>/events/left/flow/``)."""
+    folder = Path(timestamps).resolve().parent
+    if folder.name == "flow":
+        folder = folder.parent
+    if folder.name in ("left", "right") and folder.parent.name == "events":
+        folder = folder.parent.parent
+    return folder.name
+
+
 def evaluate_dsec_flow(pred_path: str | os.PathLike, gt: str | os.PathLike, out: str | os.PathLike | None = None,
                        ok_only: bool = False, figures_dir: str | os.PathLike | None = None,
-                       figure_count: int = 6) -> dict:
+                       figure_count: int = 6, sequence: str | None = None) -> dict:
     """EPE, 1PE-3PE and AE (module docstring) of the result file ``pred_path`` on the DSEC GT ``gt`` (a sequence's
     ``flow`` folder: :func:`find_flow_gt`); written as JSON to ``out`` (atomically) when given. Every GT window is
     scored where the result has its span (a flagged window with the zero flow it holds, as a submission would
@@ -205,7 +217,8 @@ def evaluate_dsec_flow(pred_path: str | os.PathLike, gt: str | os.PathLike, out:
     "missing", "pooled": {...}, "window_mean": {...}, "per_window": [...]}``; a :class:`DsecFlowError` where no GT
     window has a result window, or where a scored window's flow is NaN/inf on a pixel with GT. ``figures_dir``: also
     draw ``figure_count`` scored windows spread over the sequence there (:func:`eval.figures.save_flow_error_figure`,
-    ``window_KKKKK.png``; listed as ``"figures"``)."""
+    ``window_KKKKK.png``; listed as ``"figures"``). ``sequence``: the name ``cmax tables`` shows (default: the
+    GT's sequence folder, :func:`sequence_of_flow_gt`); ``method`` is the result's."""
     files, spans = find_flow_gt(gt)
     pred = read_result(pred_path, load_flow=False)
     _rectified_result(pred, pred_path)
@@ -260,7 +273,11 @@ def evaluate_dsec_flow(pred_path: str | os.PathLike, gt: str | os.PathLike, out:
                                    f"{files[i].name}, {1e3 * (float(pred.t1_s[k]) - float(pred.t0_s[k])):.1f} ms: "
                                    f"{epe}")
             figures_written.append(str(name))
-    result = {"pred": str(pred_path), "gt": str(gt), "protocol": "dsec_forward", "n_gt_windows": len(spans),
+    if sequence is None:
+        sequence = sequence_of_flow_gt(spans.path)
+    result = {"pred": str(pred_path), "gt": str(gt), "protocol": "dsec_forward",
+              "method": str(pred.attrs.get("method") or Path(pred_path).stem), "sequence": sequence,
+              "n_gt_windows": len(spans),
               "n_scored": len(means), "missing": [files[i].name for i in missing], "ok_only": bool(ok_only)}
     if not means:
         raise DsecFlowError(f"{gt}: no GT window with a result window has a valid GT pixel")

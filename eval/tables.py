@@ -45,8 +45,12 @@ __all__ = [
     "FlowRow",
     "Results",
     "TableError",
+    "DSEC_FLOW_PROTOCOL",
     "depth_table",
+    "dsec_flow_table",
     "egomotion_table",
+    "find_dsec_flow_scores",
+    "is_dsec_flow_scores",
     "flow_table",
     "check_metrics_format",
     "load_results",
@@ -484,3 +488,73 @@ def results_tables(res: Results, fmt: str = "markdown", include_published: bool 
 def write_text_atomic(path, text: str) -> Path:
     """Write ``text`` to ``path`` atomically (see :mod:`cmax.atomic`)."""
     return _write_text_atomic(path, text)
+
+
+# ------------------------------------------------------------------------------- DSEC optical flow
+
+#: The ``protocol`` of :func:`eval.dsec_flow.evaluate_dsec_flow`'s score files.
+DSEC_FLOW_PROTOCOL = "dsec_forward"
+_DSEC_COLUMNS = (("epe_px", "EPE", 3), ("1pe_percent", "1PE", 2), ("3pe_percent", "3PE", 2), ("ae_deg", "AE", 2))
+
+
+def is_dsec_flow_scores(path) -> bool:
+    """Whether ``path`` is a JSON file of ``cmax evaluate-dsec-flow --out`` (its ``protocol``)."""
+    path = Path(path)
+    if not (path.is_file() and path.suffix.lower() == ".json"):
+        return False
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(data, dict) and data.get("protocol") == DSEC_FLOW_PROTOCOL
+
+
+def find_dsec_flow_scores(paths: Iterable) -> list[Path]:
+    """The DSEC score files among ``paths`` (files) and under them (folders, searched recursively)."""
+    found: list[Path] = []
+    for p in map(Path, paths):
+        candidates = [p] if p.is_file() else sorted(p.rglob("*.json")) if p.is_dir() else []
+        found += [c for c in candidates if c.name != "metrics.json" and is_dsec_flow_scores(c)]
+    return found
+
+
+def dsec_flow_table(files: Iterable, fmt: str = "markdown") -> str:
+    """DSEC's optical-flow figures of score files (``cmax evaluate-dsec-flow --out``): a row per method, per
+    sequence the pooled EPE (px), 1PE and 3PE (%) and AE (deg). A TableError naming the file where one lacks a
+    figure, or where two hold the same method and sequence."""
+    rows: dict[str, dict[str, dict]] = {}
+    seen: dict[tuple, Path] = {}
+    partial = []
+    for path in map(Path, files):
+        try:
+            data = json.loads(path.read_text())
+            method, seq, pooled = str(data["method"]), str(data["sequence"]), data["pooled"]
+            figures = {key: _real(pooled[key], f"{path}: pooled {key}") for key, _, _ in _DSEC_COLUMNS}
+            scored, total = int(data["n_scored"]), int(data["n_gt_windows"])
+        except (OSError, ValueError) as exc:
+            raise TableError(f"{path}: cannot read ({exc})") from exc
+        except (KeyError, TypeError) as exc:
+            raise TableError(f"{path}: not a DSEC score file of cmax evaluate-dsec-flow (missing {exc})") from exc
+        if (method, seq) in seen:
+            raise TableError(f"{path}: {method} on {seq} is also in {seen[(method, seq)]}")
+        seen[(method, seq)] = path
+        rows.setdefault(method, {})[seq] = figures
+        if scored < total:
+            partial.append(f"{method}, {seq}: {scored} / {total}")
+    if not rows:
+        raise TableError("no DSEC score file (cmax evaluate-dsec-flow --out SCORES.json)")
+    sequences = sorted({seq for r in rows.values() for seq in r})
+    body = []
+    for method, by_seq in rows.items():
+        cells = [method]
+        for seq in sequences:
+            f = by_seq.get(seq, {})
+            cells += [_cell(f.get(key), digits, f"{method}, {seq}: {label}") for key, label, digits in _DSEC_COLUMNS]
+        body.append(cells)
+    caption = ("DSEC optical flow (forward, the rectified left event camera): EPE in pixels, 1PE / 3PE the share "
+               "of valid GT pixels with an endpoint error above 1 / 3 px, AE in degrees; pooled over every valid "
+               "pixel of the scored windows (cmax evaluate-dsec-flow).")
+    if partial:
+        caption += " Windows scored of the GT's: " + "; ".join(partial) + "."
+    return _render([(seq, len(_DSEC_COLUMNS)) for seq in sequences], [label for _, label, _ in _DSEC_COLUMNS]
+                   * len(sequences), [(None, body)], fmt, caption)

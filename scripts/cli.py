@@ -1290,6 +1290,23 @@ def _run_tables(args) -> int:
             if any(p.resolve() == target for p in read):
                 raise CliError(f"--out {args.out} is one of the metrics.json files the tables are made from; "
                                "name another file")
+    from eval.tables import dsec_flow_table, find_dsec_flow_scores
+
+    dsec = find_dsec_flow_scores(args.dirs)  # (cmax evaluate-dsec-flow --out files: a table of their own)
+
+    def dsec_only(d: Path) -> bool:  # (a score file, or a folder of them and no metrics.json)
+        if d.is_file():
+            return d in dsec
+        return d.is_dir() and any(p.is_relative_to(d) for p in dsec) and next(d.rglob("metrics.json"), None) is None
+
+    mvsec_dirs = [d for d in args.dirs if not dsec_only(Path(d))]
+    if dsec and not mvsec_dirs:
+        text = dsec_flow_table(dsec, args.format)
+        print(text, end="")
+        if args.out is not None:
+            print(f"cmax tables: -> {write_text_atomic(args.out, text)}", file=sys.stderr)
+        return 0
+    args.dirs = mvsec_dirs
     res = load_results(args.dirs, allow_mixed_protocols=args.allow_mixed_protocols)
     found = ({seq for row in res.flow for seq, _ in row.results} | {seq for row in res.egomotion for seq in row.results}
              | {seq for row in res.depth for seq in row.results})
@@ -1308,6 +1325,8 @@ def _run_tables(args) -> int:
         if other:
             print(f"cmax tables: note: flow results for {', '.join(other)} are not in the paper's columns; "
                   "show them with --sequences", file=sys.stderr)
+    if dsec:
+        text += "\n" + dsec_flow_table(dsec, args.format)
     print(text, end="" if text.endswith("\n") else "\n")
     if args.out is not None:
         replaced = Path(args.out).exists()
@@ -1975,6 +1994,9 @@ def _add_evaluate_dsec_flow(p: argparse.ArgumentParser) -> None:
     p.add_argument("--figures", default=None, metavar="DIR",
                    help="also draw windows spread over the sequence in DIR (GT, prediction, endpoint error)")
     p.add_argument("--figure-count", type=int, default=6, metavar="N", help="windows drawn with --figures (default 6)")
+    p.add_argument("--sequence", default=None, metavar="NAME",
+                   help="the sequence's name in the scores and cmax tables (default: the GT's sequence folder, "
+                        "train_optical_flow/<NAME>/flow or <NAME>/events/left/flow)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
 
 
@@ -1988,7 +2010,7 @@ def _run_evaluate_dsec_flow(args) -> int:
     _refuse_existing([args.out] if args.out else [], args.overwrite, "evaluate-dsec-flow")
     try:
         m = evaluate_dsec_flow(args.pred, args.gt, args.out, ok_only=args.ok_only, figures_dir=args.figures,
-                               figure_count=args.figure_count)
+                               figure_count=args.figure_count, sequence=args.sequence)
     except DsecFlowError as exc:
         raise CliError(str(exc)) from exc
     print(f"cmax evaluate-dsec-flow: {args.pred} on {args.gt}: {m['n_scored']} of {m['n_gt_windows']} GT windows "

@@ -272,3 +272,28 @@ def test_a_result_cropped_to_its_flow_region_is_warned_about(tmp_path):
                    more={"flow_region": "everywhere", "flow_outside_region": "zero"})
     with pytest.raises(DsecFlowError, match="attribute flow_region is 'everywhere', not four numbers"):
         evaluate_dsec_flow(pred, gt)
+
+
+def test_score_files_make_a_table(tmp_path, capsys):
+    """``cmax evaluate-dsec-flow --out`` files of two methods: ``cmax tables`` lays out their pooled figures per
+    sequence (the GT's sequence folder), notes a result short of windows, and refuses the same method twice."""
+    from eval.tables import TableError, dsec_flow_table
+    from scripts.cli import main
+
+    spans, gts, valids, preds, rates = _case(tmp_path, seed=6)
+    gt = _gt_folder(tmp_path / "zurich_city_11_a", gts, valids, spans)
+    a = _result(tmp_path / "a.h5", spans, rates)
+    b = _result(tmp_path / "b.h5", spans[:3], [r * 0.5 for r in rates[:3]], more={"method": "learned_flow"})
+    ma = evaluate_dsec_flow(a, gt, tmp_path / "scores" / "a.json")
+    mb = evaluate_dsec_flow(b, gt, tmp_path / "scores" / "b.json")
+    assert ma["sequence"] == "zurich_city_11_a" and (ma["method"], mb["method"]) == ("patch_flow", "learned_flow")
+    assert main(["tables", str(tmp_path / "scores")]) == 0
+    text = capsys.readouterr().out
+    f = ma["pooled"]
+    assert (f"| patch_flow | {f['epe_px']:.3f} | {f['1pe_percent']:.2f} | {f['3pe_percent']:.2f} | "
+            f"{f['ae_deg']:.2f} |") in text
+    assert "| learned_flow | " in text and "zurich_city_11_a EPE" in text
+    assert "Windows scored of the GT's: learned_flow, zurich_city_11_a: 3 / 4." in text
+    evaluate_dsec_flow(a, gt, tmp_path / "scores" / "again.json")
+    with pytest.raises(TableError, match="patch_flow on zurich_city_11_a is also in"):
+        dsec_flow_table(sorted((tmp_path / "scores").glob("*.json")))
