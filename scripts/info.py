@@ -100,6 +100,25 @@ def _dsec_events(path: Path) -> dict:
     return out
 
 
+def _looks_like_spans(path: Path) -> bool:
+    """Whether a ``.txt``'s first line of values holds 2 or 3 of them (a DSEC timestamp file of any name; an event
+    file's hold 4, its ``width height`` header 2 but followed by 4): only the first lines are read."""
+    from cmax._text import line_tokens
+
+    try:
+        with open(path, encoding="utf-8-sig") as f:
+            rows = []
+            for line in f:
+                tokens = line_tokens(line)
+                if tokens:
+                    rows.append(len(tokens))
+                if len(rows) == 2:
+                    break
+    except (OSError, UnicodeDecodeError):
+        return False
+    return bool(rows) and all(n in (2, 3) for n in rows) and (len(rows) == 2 or rows[0] == 3)
+
+
 def _timestamps(path: Path) -> dict:
     """A DSEC timestamp file (:func:`cmax.dsec.read_window_spans`): its windows, their span and lengths."""
     from cmax.dsec import read_window_spans
@@ -413,7 +432,8 @@ def describe(path: str | os.PathLike, time_unit: str | None = None) -> dict:
         raise InfoError(f"{path}: not a regular file or folder")
     elif path.name.lower() == "calib.txt" and _is_calib_txt(path):  # (the Event Camera Dataset's; 4 numbers
         facts = _calibration(path)  # would read as one event too)
-    elif path.name.lower() == "forward_timestamps.txt" or path.suffix.lower() == ".csv":  # (DSEC's windows)
+    elif (path.name.lower() == "forward_timestamps.txt" or path.suffix.lower() == ".csv"
+          or (path.suffix.lower() == ".txt" and _looks_like_spans(path))):  # (DSEC's windows)
         facts = _timestamps(path)
     elif path.suffix.lower() == ".png":
         facts = _flow_png(path)

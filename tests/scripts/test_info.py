@@ -374,6 +374,10 @@ def test_dsec_flow_files(tmp_path, capsys):
     assert "forward_timestamps.txt: DSEC timestamp file\n  2 windows" in out
     assert "000000.png: DSEC flow PNG (16-bit), 4 x 5 (H x W)\n  valid on 15.0 % of its pixels; flow mean 2.33 px, " \
            "largest 4.00 px" in out
+    headerless = tmp_path / "windows.txt"  # (a timestamp file of another name, as cmax solve --windows takes)
+    headerless.write_text("1000, 2000\n2000, 3500\n")
+    rc, out, err = cli(capsys, headerless)
+    assert rc == 0 and "windows.txt: DSEC timestamp file\n  2 windows" in out and "1.0-1.5 ms" in out, err
     csv = tmp_path / "zurich_city_12_a.csv"
     csv.write_text("# from_timestamp_us, to_timestamp_us, file_index\n10, 20, 820\n")
     write_png(tmp_path / "grey.png", np.zeros((3, 2), np.uint8))
