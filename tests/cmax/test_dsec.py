@@ -229,3 +229,15 @@ def test_read_rectify_map_names_a_named_pipe(tmp_path):
     pipe = tmp_path / "rectify_map.h5"
     os.mkfifo(pipe)
     assert reader_error_on(pipe, "cmax.dsec", "read_rectify_map") == f"{pipe}: not a regular file\n"
+
+
+def test_a_blosc_zstd_file_reads_where_hdf5plugin_is_installed(tmp_path):
+    """DSEC's own compression (Blosc with ZSTD): the reader registers the filter itself once hdf5plugin is importable
+    (``pip install -e '.[dsec]'``; checked with hdf5plugin 7.1.0)."""
+    hdf5plugin = pytest.importorskip("hdf5plugin")
+    arrays = _arrays()
+    blosc = hdf5plugin.Blosc(cname="zstd", clevel=1, shuffle=hdf5plugin.Blosc.SHUFFLE)
+    src = DsecEvents(_write(tmp_path / "events.h5", *arrays, **blosc))
+    got, ref = src.events(0, len(arrays[0])), _reference(*arrays)
+    for k in "xytp":
+        np.testing.assert_array_equal(getattr(got, k), getattr(ref, k))
