@@ -171,9 +171,10 @@ def egodepth_baseline(like: SolveResult, stats: TrainingStatistics, camera: Pinh
     depth = np.where(ok[:, None, None], np.float32(stats.mean_depth_m), np.float32(np.nan)) * np.ones(
         (k, h, w), np.float32)
     # the windows' settings are like's (source, windowing, camera); the units of arrays it has and this does
-    # not (the egomotion solvers' inverse depth) are not
+    # not (the egomotion solvers' inverse depth) are not, nor its rectified_events: the mean velocity is of the
+    # GT poses' frame, not of a rectified one the evaluation would turn it from (eval.evaluate.pose_frame_rotation)
     kept = {key: value for key, value in like.attrs.items()
-            if key not in ("inverse_depth_unit", "relative_inverse_depth_unit")}
+            if key not in ("inverse_depth_unit", "relative_inverse_depth_unit", "rectified_events")}
     attrs = {**kept, "baseline_of": like.attrs.get("method"), "depth_unit": "m",
              "method": "constant-depth / mean-translation baseline",
              "baseline": {"mean_depth_m": stats.mean_depth_m, "mean_velocity_m_per_s": v.tolist(),

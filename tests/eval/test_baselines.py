@@ -226,3 +226,20 @@ def test_a_count_of_the_statistics_file_that_is_not_a_whole_number_is_named(tmp_
     path.write_text(json.dumps({**good, "n_pose_pairs": 3.0}))  # (an integral float is a count)
     stats = load_training_statistics(path)
     assert (stats.n_depth_pixels, stats.n_pose_pairs) == (9, 3) and type(stats.n_pose_pairs) is int
+
+
+def test_the_baseline_of_a_rectified_result_is_scored_in_the_gt_poses_frame(tmp_path):
+    """The mean velocity is of the GT poses' frame; the baseline of a ``--rectify`` result (``rectified_events``,
+    its calibration named) must not be turned by that calibration's rectification as the result's own velocities
+    are (it was: off by MVSEC's 0.94 deg). On a GT of one constant velocity the baseline's trajectory is the GT's."""
+    from eval.calibration import MVSEC_INDOOR_FLYING_STEREO, write_camchain
+    from eval.trajectory import trajectory_from_result
+
+    rng = np.random.default_rng(0)
+    a = _gt(tmp_path / "a_gt.hdf5", 2.0, 4.0, rng)
+    yaml = write_camchain(tmp_path / "camchain-indoor.yaml", MVSEC_INDOOR_FLYING_STEREO)
+    like = dataclasses.replace(_like(), attrs={"method": "egomotion", "dt_frames": 1, "rectified_events": True,
+                                               "calibration_file": str(yaml)})
+    base = write_result(tmp_path / "base.h5", egodepth_baseline(like, training_statistics([a]), CAM))
+    gt_xyz, est_xyz, _ = trajectory_from_result(base, a, check_names=False)
+    np.testing.assert_allclose(est_xyz, gt_xyz, rtol=0, atol=1e-9)
