@@ -1293,6 +1293,8 @@ def _run_tables(args) -> int:
     from eval.tables import dsec_flow_table, find_dsec_flow_scores
 
     dsec = find_dsec_flow_scores(args.dirs)  # (cmax evaluate-dsec-flow --out files: a table of their own)
+    if args.out is not None and any(p.resolve() == Path(args.out).resolve() for p in dsec):
+        raise CliError(f"--out {args.out} is one of the DSEC score files the tables are made from; name another file")
 
     def dsec_only(d: Path) -> bool:  # (a score file, or a folder of them and no metrics.json)
         if d.is_file():

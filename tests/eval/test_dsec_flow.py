@@ -297,3 +297,20 @@ def test_score_files_make_a_table(tmp_path, capsys):
     evaluate_dsec_flow(a, gt, tmp_path / "scores" / "again.json")
     with pytest.raises(TableError, match="patch_flow on zurich_city_11_a is also in"):
         dsec_flow_table(sorted((tmp_path / "scores").glob("*.json")))
+
+
+def test_tables_out_is_not_one_of_the_score_files(tmp_path, capsys):
+    """``cmax tables SCORES --out SCORES/a.json``: the score file the table is made from is refused as ``--out`` (as a
+    metrics.json is), found in a folder as given itself; found in a folder it was replaced by the table."""
+    from scripts.cli import main
+
+    spans, gts, valids, preds, rates = _case(tmp_path, seed=6)
+    gt = _gt_folder(tmp_path / "zurich_city_11_a", gts, valids, spans)
+    scores = tmp_path / "scores" / "a.json"
+    evaluate_dsec_flow(_result(tmp_path / "a.h5", spans, rates), gt, scores)
+    before = scores.read_bytes()
+    for args in ([str(scores.parent)], [str(scores)]):
+        assert main(["tables", *args, "--out", str(scores)]) == 2
+        out, err = capsys.readouterr()
+        assert "the tables are made from; name another file" in err and not out
+        assert scores.read_bytes() == before
