@@ -140,6 +140,7 @@ from cmax.stereo import NO_MOTION_DEPTH
 from eval._checks import flag, real_array
 from eval.flow_gt import FlowGTError, propagate_flow_gt
 from eval.metrics import (
+    GT_ROTATION_TOL,
     MetricsError,
     aggregate_depth_errors,
     depth_errors,
@@ -916,7 +917,9 @@ def result_rectification(attrs: dict, sensor_size=None) -> tuple[np.ndarray | No
     camera's frame to the rectified one (``X_rect = R X_cam``: the ``rectification_matrix`` of the calibration it
     names, ``calibration_file`` or ``calibration``, cam0, or cam1 for ``camera`` "right"; identity for an entry
     without one, the monocular convention, and for an Event Camera Dataset calib.txt) and ""; ``(None, why)`` where
-    that calibration cannot be read; ``(None, "")`` for a result on raw pixels. Its velocities are of the
+    that calibration cannot be read or its matrix is no rotation (``R^T R`` off the identity by more
+    than :data:`eval.metrics.GT_ROTATION_TOL`; one within it, rounded, is taken as its nearest rotation); ``(None,
+    "")`` for a result on raw pixels. Its velocities are of the
     rectified frame, the frame the solver's rectified camera has."""
     if not attrs.get("rectified_events"):
         return None, ""
@@ -929,11 +932,24 @@ def result_rectification(attrs: dict, sensor_size=None) -> tuple[np.ndarray | No
         path = find_camchain(named)
         if is_calib_txt(path):
             return np.eye(3), ""
-        entry = read_camera(path, "cam1" if attrs.get("camera") == "right" else "cam0")
+        key = "cam1" if attrs.get("camera") == "right" else "cam0"
+        entry = read_camera(path, key)
     except CalibrationError as exc:
         return None, str(exc)
     r = entry.rectification_matrix
-    return (np.eye(3) if r is None else np.asarray(r, dtype=np.float64)), ""
+    if r is None:
+        return np.eye(3), ""
+    # (a matrix written to 5 decimals is a rotation only to about 1e-5, which egomotion_scores refused, and the
+    # whole evaluation with it: its nearest rotation is taken)
+    r = np.asarray(r, dtype=np.float64)
+    off = float(np.abs(r.T @ r - np.eye(3)).max())
+    if not (off <= GT_ROTATION_TOL and np.linalg.det(r) > 0):
+        return None, (f"{path}: {key}: rectification_matrix is not a rotation (R^T R off the identity by {off:.3g}, "
+                      f"det {float(np.linalg.det(r)):.6g})")
+    if off <= 1e-9:
+        return r, ""
+    u, _, vt = np.linalg.svd(r)
+    return u @ vt, ""
 
 
 def egomotion_scores(spans, ks, w, v, pts: np.ndarray, poses: np.ndarray, finite: np.ndarray,

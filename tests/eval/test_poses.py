@@ -178,3 +178,45 @@ def test_a_result_on_rectified_events_is_turned_into_the_cameras_frame(tmp_path)
     assert m["egomotion"]["arpe_deg"] == pytest.approx(raw["egomotion"]["arpe_deg"])
     with pytest.raises(EvaluationError, match="frame_rotation must be a"):
         egomotion_scores([(0.0, 1.0)], [0], np.zeros((1, 3)), None, ts, poses, np.ones(ts.size, bool), 2 * R)
+
+
+def test_a_rectification_matrix_written_to_five_decimals_turns_the_result(tmp_path):
+    """A calibration whose rectification_matrix is rounded to 5 decimals (R^T R off by 1e-5, as a YAML written by
+    hand) turns the result by the nearest rotation (it was an EvaluationError that stopped the whole evaluation,
+    naming no file); a matrix that is no rotation (twice one) is named, and the result scored as it is."""
+    import dataclasses
+
+    from eval.calibration import MVSEC_INDOOR_FLYING_STEREO, StereoCalibration, write_camchain
+    from eval.evaluate import result_rectification
+
+    R = np.asarray(MVSEC_INDOOR_FLYING_STEREO.left.rectification_matrix)
+    w, v = np.array([0.3, -0.2, 0.5]), np.array([0.2, 0.1, 1.0])
+    ts = 100.0 + 0.05 * np.arange(8)
+    poses = np.array([expm((t - ts[0]) * _twist(w, v)) for t in ts])
+    gt_txt = tmp_path / "groundtruth.txt"
+    _write_tum(gt_txt, ts, poses)
+    k = ts.size - 1
+
+    def result(name, matrix):
+        left = dataclasses.replace(MVSEC_INDOOR_FLYING_STEREO.left, rectification_matrix=matrix)
+        yaml = write_camchain(tmp_path / f"camchain-{name}.yaml",
+                              StereoCalibration(left, MVSEC_INDOOR_FLYING_STEREO.right))
+        path = tmp_path / f"{name}.h5"
+        extras = {"angular_velocity_rad_per_s": np.tile(R @ w, (k, 1)), "linear_velocity": np.tile(R @ v, (k, 1))}
+        write_result(path, SolveResult(ts[:-1], ts[1:], np.zeros((k, 2, 2, 2), np.float32), np.ones(k),
+                                       np.full(k, 0.5), np.zeros(k), np.zeros(k, np.int64), np.full(k, 100, np.int64),
+                                       ("ok",) * k, (2, 2), extras=extras,
+                                       attrs={"method": "egomotion", "rectified_events": True,
+                                              "calibration_file": str(yaml)}))
+        return path, yaml
+
+    rounded, _ = result("rounded", np.round(R, 5))
+    m = evaluate_poses(rounded, gt_txt)
+    assert m["egomotion"]["arre_rad"] < 1e-4 and m["egomotion"]["arpe_deg"] < 1e-2, m["egomotion"]
+    assert "rectification_matrix (0.94 deg)" in m["notes"][0]
+    scaled, yaml = result("scaled", 2 * R)
+    rot, why = result_rectification({"rectified_events": True, "calibration_file": str(yaml)})
+    assert rot is None and f"{yaml}: cam0: rectification_matrix is not a rotation" in why
+    with pytest.warns(UserWarning, match="its calibration cannot be read"):
+        m = evaluate_poses(scaled, gt_txt)
+    assert 0.1 < m["egomotion"]["arpe_deg"] < 0.95
