@@ -299,8 +299,9 @@ class MvsecGT:
     @property
     def pose_frame(self) -> str:
         """The frame ``pose`` is of: its ``pose_frame`` attribute (``"rectified"``: the rectified camera's, as the
-        simulator writes), else ``"camera"``: the camera's own frame (MVSEC's files, which state none: their
-        poses are of the left DAVIS, the maintainers say, not of its rectified frame)."""
+        simulator writes), else ``"camera"``: the camera's own frame (MVSEC's files, which state none: "the poses
+        are all in camera frame", its maintainers answered in daniilidis-group/mvsec issue #6, read here as the
+        calibrated left DAVIS's frame, not its rectified one)."""
         value = self._dataset("pose").attrs.get("pose_frame", "camera")
         value = value.decode() if isinstance(value, bytes) else str(value)
         if value not in POSE_FRAMES:
