@@ -137,6 +137,33 @@ def test_poses_inside_the_windows_are_not_another_clock(tmp_path):
                                    "start to its end")
 
 
+_W_RECT, _V_RECT = np.array([0.3, -0.2, 0.5]), np.array([0.2, 0.1, 1.0])
+
+
+def _rectified_case(tmp_path):
+    """(R of MVSEC indoor_flying's left camera, pose times, camera-frame TUM poses of a constant twist (written to
+    ``groundtruth.txt``), their path, the window count)."""
+    from eval.calibration import MVSEC_INDOOR_FLYING_STEREO
+
+    R = np.asarray(MVSEC_INDOOR_FLYING_STEREO.left.rectification_matrix)
+    ts = 100.0 + 0.05 * np.arange(8)
+    poses = np.array([expm((t - ts[0]) * _twist(_W_RECT, _V_RECT)) for t in ts])
+    gt_txt = tmp_path / "groundtruth.txt"
+    _write_tum(gt_txt, ts, poses)
+    return R, ts, poses, gt_txt, ts.size - 1
+
+
+def _rectified_frame_result(path, R, ts, attrs):
+    """A result over the pose intervals holding the rectified frame's twist, ``R w`` and ``R v``."""
+    k = ts.size - 1
+    extras = {"angular_velocity_rad_per_s": np.tile(R @ _W_RECT, (k, 1)),
+              "linear_velocity": np.tile(R @ _V_RECT, (k, 1))}
+    write_result(path, SolveResult(ts[:-1], ts[1:], np.zeros((k, 2, 2, 2), np.float32), np.ones(k), np.full(k, 0.5),
+                                   np.zeros(k), np.zeros(k, np.int64), np.full(k, 100, np.int64), ("ok",) * k, (2, 2),
+                                   extras=extras, attrs={"method": "egomotion", **attrs}))
+    return path
+
+
 def test_a_result_on_rectified_events_is_turned_into_the_cameras_frame(tmp_path):
     """A result solved with --rectify holds the rectified frame's twist, ``R w`` and ``R v`` (``X_rect = R X_cam``,
     MVSEC indoor_flying's left rectification, 0.94 deg): against the camera-frame poses it scores 0 once turned
@@ -145,22 +172,11 @@ def test_a_result_on_rectified_events_is_turned_into_the_cameras_frame(tmp_path)
     from eval.calibration import MVSEC_INDOOR_FLYING_STEREO, write_camchain
     from eval.evaluate import egomotion_scores, result_rectification
 
-    R = np.asarray(MVSEC_INDOOR_FLYING_STEREO.left.rectification_matrix)
+    R, ts, poses, gt_txt, _ = _rectified_case(tmp_path)
     yaml = write_camchain(tmp_path / "camchain-indoor.yaml", MVSEC_INDOOR_FLYING_STEREO)
-    w, v = np.array([0.3, -0.2, 0.5]), np.array([0.2, 0.1, 1.0])
-    ts = 100.0 + 0.05 * np.arange(8)
-    poses = np.array([expm((t - ts[0]) * _twist(w, v)) for t in ts])
-    gt_txt = tmp_path / "groundtruth.txt"
-    _write_tum(gt_txt, ts, poses)
-    k = ts.size - 1
 
     def result(name, attrs):
-        path = tmp_path / name
-        extras = {"angular_velocity_rad_per_s": np.tile(R @ w, (k, 1)), "linear_velocity": np.tile(R @ v, (k, 1))}
-        write_result(path, SolveResult(ts[:-1], ts[1:], np.zeros((k, 2, 2, 2), np.float32), np.ones(k),
-                                       np.full(k, 0.5), np.zeros(k), np.zeros(k, np.int64), np.full(k, 100, np.int64),
-                                       ("ok",) * k, (2, 2), extras=extras, attrs={"method": "egomotion", **attrs}))
-        return path
+        return _rectified_frame_result(tmp_path / name, R, ts, attrs)
 
     rect = result("rect.h5", {"rectified_events": True, "calibration_file": str(yaml)})
     rot, why = result_rectification({"rectified_events": True, "calibration_file": str(yaml)})
@@ -189,26 +205,14 @@ def test_a_rectification_matrix_written_to_five_decimals_turns_the_result(tmp_pa
     from eval.calibration import MVSEC_INDOOR_FLYING_STEREO, StereoCalibration, write_camchain
     from eval.evaluate import result_rectification
 
-    R = np.asarray(MVSEC_INDOOR_FLYING_STEREO.left.rectification_matrix)
-    w, v = np.array([0.3, -0.2, 0.5]), np.array([0.2, 0.1, 1.0])
-    ts = 100.0 + 0.05 * np.arange(8)
-    poses = np.array([expm((t - ts[0]) * _twist(w, v)) for t in ts])
-    gt_txt = tmp_path / "groundtruth.txt"
-    _write_tum(gt_txt, ts, poses)
-    k = ts.size - 1
+    R, ts, _, gt_txt, _ = _rectified_case(tmp_path)
 
     def result(name, matrix):
         left = dataclasses.replace(MVSEC_INDOOR_FLYING_STEREO.left, rectification_matrix=matrix)
         yaml = write_camchain(tmp_path / f"camchain-{name}.yaml",
                               StereoCalibration(left, MVSEC_INDOOR_FLYING_STEREO.right))
-        path = tmp_path / f"{name}.h5"
-        extras = {"angular_velocity_rad_per_s": np.tile(R @ w, (k, 1)), "linear_velocity": np.tile(R @ v, (k, 1))}
-        write_result(path, SolveResult(ts[:-1], ts[1:], np.zeros((k, 2, 2, 2), np.float32), np.ones(k),
-                                       np.full(k, 0.5), np.zeros(k), np.zeros(k, np.int64), np.full(k, 100, np.int64),
-                                       ("ok",) * k, (2, 2), extras=extras,
-                                       attrs={"method": "egomotion", "rectified_events": True,
-                                              "calibration_file": str(yaml)}))
-        return path, yaml
+        attrs = {"rectified_events": True, "calibration_file": str(yaml)}
+        return _rectified_frame_result(tmp_path / f"{name}.h5", R, ts, attrs), yaml
 
     rounded, _ = result("rounded", np.round(R, 5))
     m = evaluate_poses(rounded, gt_txt)
