@@ -189,6 +189,7 @@ def predict_egodepth(checkpoint: str | os.PathLike, data_file: str | os.PathLike
                       "input_num_events": i1 - i0}
             if ev is not None and grid is not None:
                 ev = rectify_fn(ev)  # as in training; the outputs go back to the raw grid below
+                extras["input_num_events"] = len(ev)  # (the network's input: the events the rectification kept)
                 if len(ev) < 2:
                     ev, status = None, "too_few_events"
             if ev is not None:

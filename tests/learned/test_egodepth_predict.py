@@ -192,6 +192,17 @@ def test_rectified_prediction_returns_raw_grid_outputs(trained, tmp_path):
     np.testing.assert_array_equal(mir.flow_px_per_s[:, 0], -base.flow_px_per_s[:, 0, :, ::-1])
     np.testing.assert_array_equal(mir.flow_px_per_s[:, 1], base.flow_px_per_s[:, 1, :, ::-1])
     np.testing.assert_array_equal(mir.extras["angular_velocity_rad_per_s"], base.extras["angular_velocity_rad_per_s"])
+    np.testing.assert_array_equal(same.extras["input_num_events"], base.extras["input_num_events"])
+    # maps that put the right half of the image beyond it: the input counts the events the rectification kept
+    half = tmp_path / "half_calib"
+    shutil.copytree(calib, half)
+    for f in half.glob("*_map.txt"):
+        f.unlink()
+    write_rectification_maps(half, "half", xx + w / 2, yy, xx + w / 2, yy)
+    cut = read_result(predict_egodepth(ckpt, seq["data"], 1, tmp_path / "cut.h5", progress=False, rectify=True,
+                                       calib=half))
+    kept, whole = cut.extras["input_num_events"], base.extras["input_num_events"]
+    assert np.all(kept < 0.75 * whole) and np.all(kept > 0.25 * whole), (kept, whole)
     nomaps = tmp_path / "nomaps"
     nomaps.mkdir()
     shutil.copy(next(calib.glob("camchain*.yaml")), nomaps)
