@@ -400,7 +400,7 @@ def describe(path: str | os.PathLike, time_unit: str | None = None) -> dict:
     """The facts of ``path`` (module docstring), with ``path`` and ``kind``. Raises :class:`InfoError` for a
     path of no known kind, and the readers' own errors (naming the file) for a damaged one. ``time_unit``: an
     .npz's unit of t, as ``cmax solve --time-unit`` (None: integers are microseconds, floats seconds)."""
-    from cmax.dsec import is_dsec_events
+    from cmax.dsec import is_dsec_events, is_dsec_file
     from cmax.events import is_event_text
 
     path = Path(path)
@@ -422,6 +422,11 @@ def describe(path: str | os.PathLike, time_unit: str | None = None) -> dict:
         elif (path / "forward_timestamps.txt").is_file() or (
                 path.name == "forward" and (path.parent / "forward_timestamps.txt").is_file()):
             facts = _flow_gt(path)
+        elif is_dsec_file(path / "events.h5"):  # (one camera's folder: events/left of a DSEC sequence)
+            parts = {"events": (path / "events.h5", _dsec_events),
+                     "rectify_map": (path / "rectify_map.h5", _rectify_map), "flow_gt": (path / "flow", _flow_gt)}
+            facts = {"kind": "dsec_camera_folder", **{key: {"path": str(p), **read(p)} if p.exists() else None
+                                                      for key, (p, read) in parts.items()}}
         elif any(path.glob("*_data.hdf5")):
             names = sorted(p.name[:-len("_data.hdf5")] for p in path.glob("*_data.hdf5"))
             facts = {"kind": "sequences", "sequences": names}
@@ -499,6 +504,18 @@ def format_info(facts: dict) -> list[str]:
         return [f"{path}: DSEC event file", f"  {facts['events']:,} events{_seconds(facts)} (t_offset "
                 f"{facts['t_offset_us']} us), sensor {facts['sensor_size'][0]} x {facts['sensor_size'][1]} (H x W, "
                 "DSEC's: the file holds none)"]
+    if kind == "dsec_camera_folder":
+        lines = [f"{path}: a DSEC camera's folder (events.h5"
+                 + (", rectify_map.h5" if facts["rectify_map"] else "") + (", flow/" if facts["flow_gt"] else "")
+                 + ")"]
+        for entry in (facts["events"], facts["rectify_map"], facts["flow_gt"]):
+            if entry is not None:
+                lines += ["  " + line for line in format_info(entry)]
+        grid = (facts["rectify_map"] or {}).get("sensor_size") or (facts["flow_gt"] or {}).get("shape")
+        if grid and list(grid) != list(facts["events"]["sensor_size"]):
+            lines.append(f"  the maps are {grid[0]} x {grid[1]}, not DSEC's {facts['events']['sensor_size'][0]} x "
+                         f"{facts['events']['sensor_size'][1]}: give cmax solve --sensor-size {grid[0]} {grid[1]}")
+        return lines
     if kind in ("dsec_timestamps", "dsec_flow_gt"):
         what = ("DSEC flow GT" if kind == "dsec_flow_gt" else "DSEC timestamp file") + (
             " (with file_index: a test sequence's)" if facts["file_index"] else "")

@@ -395,3 +395,29 @@ def test_dsec_flow_files(tmp_path, capsys):
     (root / "forward" / "000002.png").unlink()
     rc, _, err = cli(capsys, root)
     assert rc == 2 and "1 PNG(s), but" in err
+
+
+def test_a_dsec_camera_folder(tmp_path, capsys):
+    """A folder holding a DSEC events.h5 (and its rectify_map.h5 and flow/, as cmax convert --to dsec writes them):
+    each part described, and a map of another size than DSEC's sensor named with the option to give."""
+    from eval.dsec_flow import write_flow_png
+
+    d = tmp_path / "thun_00_a" / "events" / "left"
+    d.mkdir(parents=True)
+    with h5py.File(d / "events.h5", "w") as f:
+        for k, v in (("x", [1, 2]), ("y", [3, 4]), ("t", [0, 10]), ("p", [0, 1])):
+            f[f"events/{k}"] = np.asarray(v, np.uint16 if k in "xy" else np.uint32 if k == "t" else np.uint8)
+        f["t_offset"] = np.int64(5_000_000)
+    rc, out, err = cli(capsys, d)
+    assert rc == 0 and out.startswith(f"{d}: a DSEC camera's folder (events.h5)\n  {d / 'events.h5'}: DSEC event "
+                                      "file\n    2 events"), (out, err)
+    m = np.stack(np.meshgrid(np.arange(5.0), np.arange(4.0)), axis=-1)
+    with h5py.File(d / "rectify_map.h5", "w") as f:
+        f["rectify_map"] = m
+    (d / "flow" / "forward").mkdir(parents=True)
+    write_flow_png(d / "flow" / "forward" / "000000.png", np.ones((2, 4, 5)))
+    (d / "flow" / "forward_timestamps.txt").write_text("5000000, 5000010\n")
+    rc, out, err = cli(capsys, d)
+    assert rc == 0 and "(events.h5, rectify_map.h5, flow/)" in out and "DSEC rectification map, 4 x 5" in out
+    assert "DSEC flow GT\n    1 windows" in out
+    assert "the maps are 4 x 5, not DSEC's 480 x 640: give cmax solve --sensor-size 4 5" in out
