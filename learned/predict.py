@@ -72,6 +72,26 @@ def window_input(data, t0_s: float, t1_s: float, count: int, centre: int | None 
     return "ok", ev, (i0, i1)
 
 
+def network_input(data, t0_s: float, t1_s: float, count: int, centre: int | None = None, transform=None):
+    """``(status, events, extras)`` of a window's network input: :func:`window_input`'s events, passed through
+    ``transform`` where given (a rectification: fewer than 2 events kept is ``too_few_events``), and the extras that
+    describe them, ``input_t0_s``, ``input_t1_s`` (NaN without events) and ``input_num_events`` (the events the
+    network sees); ``zero_duration`` where they span no time. Shared by the predictors."""
+    status, ev, (i0, i1) = (window_input(data, t0_s, t1_s, count) if centre is None
+                            else window_input(data, t0_s, t1_s, count, centre))
+    extras = {"input_t0_s": np.nan, "input_t1_s": np.nan, "input_num_events": i1 - i0}
+    if ev is not None and transform is not None:
+        ev = transform(ev)
+        extras["input_num_events"] = len(ev)  # (the network's input: the events the rectification kept)
+        if len(ev) < 2:
+            ev, status = None, "too_few_events"
+    if ev is not None:
+        extras["input_t0_s"], extras["input_t1_s"] = float(ev.t[0]), float(ev.t[-1])
+        if status == "ok" and not extras["input_t1_s"] > extras["input_t0_s"]:
+            status = "zero_duration"
+    return status, ev, extras
+
+
 def network_record(t0_s: float, t1_s: float, e0: int, e1: int, flow: np.ndarray, status: str, start: float,
                    extras: dict) -> WindowRecord:
     """The result-file row of a network's window (no loss values, no iterations; ``start`` is the
@@ -201,19 +221,9 @@ def _flow_records(model, data, count: int, r: _Region, bins: int, device, centre
         t0, t1, e0, e1 = window.t0_s, window.t1_s, window.e0, window.e1
         start = time.perf_counter()
         flow = np.zeros((2, r.big_h, r.big_w), dtype=np.float32)
-        status, ev, (i0, i1) = (window_input(data, t0, t1, count) if centres is None
-                                else window_input(data, t0, t1, count, centres[k]))
-        extras = {"input_t0_s": np.nan, "input_t1_s": np.nan, "input_num_events": i1 - i0}
-        if ev is not None and transform is not None:
-            ev = transform(ev)
-            extras["input_num_events"] = len(ev)  # (the network's input: the events the rectification kept)
-            if len(ev) < 2:
-                ev, status = None, "too_few_events"
+        status, ev, extras = network_input(data, t0, t1, count, None if centres is None else centres[k], transform)
         if ev is not None:
-            tn0, tn1 = float(ev.t[0]), float(ev.t[-1])
-            extras["input_t0_s"], extras["input_t1_s"] = tn0, tn1
-            if status == "ok" and not tn1 > tn0:
-                status = "zero_duration"
+            tn0, tn1 = extras["input_t0_s"], extras["input_t1_s"]
             if status == "ok":
                 xs = ev.x.astype(np.float32) - np.float32(r.x0)
                 ys = ev.y.astype(np.float32) - np.float32(r.y0)

@@ -48,8 +48,8 @@ from .egodepth_geometry import flow_from_disparity_pose, pose_to_relative_motion
 from .predict import (
     check_predict_args,
     input_count,
+    network_input,
     network_record,
-    window_input,
     write_network_result,
 )
 from .train_egodepth import egodepth_model_from_checkpoint, load_stereo_cameras, read_egodepth_checkpoint
@@ -182,19 +182,13 @@ def predict_egodepth(checkpoint: str | os.PathLike, data_file: str | os.PathLike
             t0, t1, e0, e1 = window.t0_s, window.t1_s, window.e0, window.e1
             start = time.perf_counter()
             flow = np.zeros((2, big_h, big_w), dtype=np.float32)
-            status, ev, (i0, i1) = window_input(data, t0, t1, count)
+            # (rectified as in training; the outputs go back to the raw grid below)
+            status, ev, inputs = network_input(data, t0, t1, count, transform=rectify_fn if grid is not None else None)
             extras = {"angular_velocity_rad_per_s": nan3, "linear_velocity": nan3,
                       "depth_m": np.full((big_h, big_w), np.nan, np.float32), "pose_euler_rad": nan3,
-                      "pose_translation_m": nan3, "input_t0_s": np.nan, "input_t1_s": np.nan,
-                      "input_num_events": i1 - i0}
-            if ev is not None and grid is not None:
-                ev = rectify_fn(ev)  # as in training; the outputs go back to the raw grid below
-                extras["input_num_events"] = len(ev)  # (the network's input: the events the rectification kept)
-                if len(ev) < 2:
-                    ev, status = None, "too_few_events"
+                      "pose_translation_m": nan3, **inputs}
             if ev is not None:
-                tn0, tn1 = float(ev.t[0]), float(ev.t[-1])
-                extras["input_t0_s"], extras["input_t1_s"] = tn0, tn1
+                tn0, tn1 = inputs["input_t0_s"], inputs["input_t1_s"]
                 if status == "ok":
                     full_vol = _volume(ev, 0, 0, big_h, big_w, pad_h, pad_w, bins, tn0, tn1)
                     with torch.no_grad():
