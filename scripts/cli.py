@@ -87,6 +87,7 @@ from cmax.driver import (
     windows_by_count,
     windows_by_time,
 )
+from cmax.dsec import is_dsec_file
 from cmax.egomotion import RIGID_INITS
 from cmax.events import (
     TIME_UNITS,
@@ -858,7 +859,7 @@ def _open_input(args):
     """(source, windows, input attrs, note) for the EVENTS argument."""
     path = Path(args.events)
     suffix = path.suffix.lower()
-    if suffix in _MVSEC_SUFFIXES and _is_dsec(path):
+    if suffix in _MVSEC_SUFFIXES and is_dsec_file(path):
         return _open_dsec(args, path)
     if suffix in _MVSEC_SUFFIXES:
         if args.time_unit is not None:
@@ -916,14 +917,6 @@ def _open_input(args):
     raise CliError(f"EVENTS must be an MVSEC *_data.hdf5 (.hdf5, .h5), an .npz with t, x, y, p, or a text file "
                    f"(.txt, .txt.gz) of lines 't x y p'; "
                    f"got {str(path)!r}")
-
-
-def _is_dsec(path: Path) -> bool:
-    """Whether ``path`` is a DSEC event file (:func:`cmax.dsec.is_dsec_file`; anything else, unreadable files
-    included, goes to the MVSEC reader, whose errors name what is missing)."""
-    from cmax.dsec import is_dsec_file
-
-    return is_dsec_file(path)
 
 
 def _open_dsec(args, path: Path):
@@ -1759,7 +1752,7 @@ def _run_predict(args) -> int:
         _refuse_existing([args.out, parts_dir_for(args.out)], args.overwrite, "predict; --resume continues or keeps "
                          "a run of the same options")
     data_path = Path(args.data)
-    if data_path.suffix.lower() not in _MVSEC_SUFFIXES or _is_dsec(data_path):
+    if data_path.suffix.lower() not in _MVSEC_SUFFIXES or is_dsec_file(data_path):
         return _predict_event_file(args)
     for flag, value in (("--windows", args.windows), ("--rectify-map", args.rectify_map),
                         ("--sensor-size", args.sensor_size)):
