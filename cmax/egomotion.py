@@ -179,7 +179,11 @@ class EgomotionConfig:
     warm_chain: int = 0
 
     def __post_init__(self) -> None:
-        check_field_types(self)
+        # the fields the solvers pass on to a PatchFlowConfig (the rotation levels' canvas, the flow start's patches)
+        # held to its bounds here: past them its ValueError came when the solver was made (a traceback of cmax solve
+        # --set canvas_margin_px=3000) or at every window (init_patch_size); every integer within int64
+        check_field_types(self, {"canvas_margin_px": _UPPER_BOUNDS["canvas_margin_px"],
+                                 "init_patch_size": _UPPER_BOUNDS["patch_size"]})
         n = len(self.level_scales)
         if n < 1 or len(self.level_max_events) != n or len(self.max_iter) != n:
             raise ValueError("level_scales, level_max_events and max_iter need one entry per level")
@@ -212,15 +216,6 @@ class EgomotionConfig:
             raise ValueError(f"min_events must be >= 0, got {self.min_events}")
         if self.warm_chain < 0:
             raise ValueError(f"warm_chain must be >= 0 (0: off), got {self.warm_chain}")
-        # the fields the solvers pass on to a PatchFlowConfig (the rotation levels' canvas, the flow start's patches
-        # and dither) held to its bounds here: past them its ValueError came when the solver was made (a traceback
-        # of cmax solve --set canvas_margin_px=3000) or at every window (init_patch_size, a negative dither_seed)
-        for name, bound_of in (("canvas_margin_px", "canvas_margin_px"), ("init_patch_size", "patch_size"),
-                               ("dither_seed", "dither_seed")):
-            bound, why = _UPPER_BOUNDS[bound_of]
-            if getattr(self, name) > bound:
-                raise ValueError(f"EgomotionConfig.{name} must be at most {bound} ({why}), got "
-                                 f"{getattr(self, name)!r}")
         if self.dither_seed < 0:
             raise ValueError(f"EgomotionConfig.dither_seed must be an integer >= 0, got {self.dither_seed!r}")
 

@@ -50,9 +50,8 @@ Method (deterministic: no random start; the dither below is seeded):
 from __future__ import annotations
 
 import math
-import numbers
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from functools import lru_cache
 
 import numpy as np
@@ -82,8 +81,9 @@ def _blas_controller() -> ThreadpoolController:
 # Upper bounds of PatchFlowConfig's integer fields, each with its reason (a typo such as 10**30 was taken: the
 # search refinement, propagation and context-ring loops ran for ever, a canvas margin asked numpy for an array
 # beyond its dimensions, and an integer past int64 failed numpy's isfinite here, or the result file's attribute
-# after the whole solve). Measured on a 30k-event 346 x 260 window (0.15 s with the defaults): 100 propagation
-# rounds 0.4 s, a 101-step search 1.5 s, a 2048 px margin 1.4 s.
+# after the whole solve; :func:`cmax._config.check_field_types` holds the other integers to int64). Measured on
+# a 30k-event 346 x 260 window (0.15 s with the defaults): 100 propagation rounds 0.4 s, a 101-step search 1.5 s,
+# a 2048 px margin 1.4 s.
 _EVENTS_BOUND = (10 ** 12, "events: more than any window holds")
 _PIXELS_BOUND = (65536, "pixels: wider than any sensor, one patch")
 _UPPER_BOUNDS = {
@@ -103,23 +103,7 @@ _UPPER_BOUNDS = {
     "search_refine_rounds": (64, "each halves the step: 64 reach 2**-64 of the grid spacing"),
     "propagation_rounds": (1000, "rounds over every patch; the default is 2"),
     "final_context_rings": (1000, "rings of patches: more than any grid is wide"),
-    "search_levels": (2 ** 63 - 1, "the largest integer a result file's attribute holds"),
-    "dither_seed": (2 ** 63 - 1, "the largest integer a result file's attribute holds"),
 }
-_INT64_MAX = 2 ** 63 - 1
-
-
-def _check_upper_bounds(config) -> None:
-    """ValueError naming the first field of ``config`` above its bound in :data:`_UPPER_BOUNDS`, or the first
-    numeric field holding an integer beyond int64 (a float field too: 10**30 given for ``ftol``)."""
-    for f in fields(config):
-        value = getattr(config, f.name)
-        values = value if isinstance(value, tuple) else (value,)
-        if not all(isinstance(v, numbers.Integral) and not isinstance(v, bool) for v in values):
-            continue  # (floats: finite where declared, by check_field_types; other fields: the config's own checks)
-        bound, why = _UPPER_BOUNDS.get(f.name, (_INT64_MAX, "the largest integer a result file's attribute holds"))
-        if max(values, default=0) > bound:
-            raise ValueError(f"PatchFlowConfig.{f.name} must be at most {bound} ({why}), got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -250,8 +234,7 @@ class PatchFlowConfig:
     no_motion_exit_ratio: float = 1.05
 
     def __post_init__(self) -> None:
-        check_field_types(self)
-        _check_upper_bounds(self)
+        check_field_types(self, _UPPER_BOUNDS)  # (and every integer within int64)
         if self.dither_seed < 0:  # (numpy's bare "expected non-negative integer" when the solver was made)
             raise ValueError(f"PatchFlowConfig.dither_seed must be an integer >= 0, got {self.dither_seed!r}")
         if self.model not in MODELS:
@@ -272,6 +255,11 @@ class PatchFlowConfig:
             number = not isinstance(value, bool) and isinstance(value, (int, float, np.integer, np.floating))
             if not (number and np.isfinite(value) and value >= 0):
                 raise ValueError(f"PatchFlowConfig.{name} must be a finite number >= 0, got {value!r}")
+        outside = [k for k in self.search_levels if not 1 <= k < len(self.level_scales)]
+        if outside:  # (such an entry was ignored: no level was searched for it)
+            raise ValueError(f"PatchFlowConfig.search_levels {self.search_levels} holds {outside}, not a patch level: "
+                             f"with {len(self.coarse_patch_sizes)} coarse grid(s) the patch levels are 1 (the "
+                             f"first, always searched) to {len(self.level_scales) - 1} (the final grid)")
         if len(self.max_iter) != len(self.level_scales):
             raise ValueError(f"max_iter needs one entry per level ({len(self.level_scales)}), got {self.max_iter}")
         if len(self.level_max_events) != len(self.level_scales):

@@ -467,3 +467,17 @@ def test_config_holds_the_fields_it_passes_to_patch_flow_to_its_bounds():
     PatchFlowConfig(canvas_margin_px=c.canvas_margin_px, patch_size=c.init_patch_size, dither_seed=c.dither_seed)
     cam = PinholeCamera(fx=40.0, fy=40.0, cx=20.0, cy=15.0, sensor_size=(30, 40))
     RotationSolver(cam, EgomotionConfig(canvas_margin_px=2048))  # (the bound itself: the solver is made)
+
+
+def test_config_integers_must_fit_64_bits():
+    """An integer past int64 in any numeric field (a typo such as 2**70) was taken by EgomotionConfig: numba's
+    OverflowError came in the solve, or h5py's when the result file's attributes were written after the whole
+    run. It is refused when the config is made, naming the field; the bound itself is fine."""
+    for kw, message in (({"rigid_max_iter": (100, 2 ** 63)}, r"EgomotionConfig.rigid_max_iter must be at most "
+                                                             r"9223372036854775807 \(the largest integer"),
+                        ({"eps": 10 ** 30}, r"EgomotionConfig.eps must be at most 9223372036854775807"),
+                        ({"min_events": -2 ** 63 - 1}, r"EgomotionConfig.min_events must be at least "
+                                                       r"-9223372036854775808")):
+        with pytest.raises(ValueError, match=message):
+            EgomotionConfig(**kw)
+    assert EgomotionConfig(rigid_max_iter=(100, 2 ** 63 - 1), eps=1e30).eps == 1e30  # (a float may be large)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -244,12 +245,30 @@ def test_config_tuple_and_float_fields_are_bounded_too():
             ({"level_max_events": (4000, 10 ** 30, 0, 0)}, r"level_max_events must be at most 1000000000000"),
             ({"coarse_patch_sizes": (64, 10 ** 30)}, r"coarse_patch_sizes must be at most 65536"),
             ({"search_levels": (2, 2 ** 63)}, r"search_levels must be at most 9223372036854775807"),
+            ({"propagation_rounds": 2 ** 63}, r"propagation_rounds must be at most 1000 \(rounds"),
             ({"ftol": 10 ** 30}, r"ftol must be at most 9223372036854775807"),  # (a bare isfinite TypeError)
             ({"dither_seed": -1}, r"dither_seed must be an integer >= 0"),  # (numpy's bare error in the solve)
     ):
         with pytest.raises(ValueError, match=f"PatchFlowConfig.{message}"):
             PatchFlowConfig(**kwargs)
     assert PatchFlowConfig(max_iter=(100000,) * 4, ftol=1e30).max_iter == (100000,) * 4
+
+
+def test_config_search_levels_must_name_patch_levels():
+    """An entry of search_levels that is no patch level (0, the global level, or past the final grid) was
+    silently ignored: a user who asked for a searched level got none. Each entry must be 1 .. levels - 1."""
+    for levels, bad in (((5,), [5]), ((2, 0), [0]), ((4,), [4]), ((-1, 3), [-1])):
+        with pytest.raises(ValueError, match=rf"search_levels {re.escape(str(levels))} holds "
+                                             rf"{re.escape(str(bad))}, not a patch level: with 2 coarse grid\(s\) "
+                                             r"the patch levels are 1 \(the first, always searched\) to 3"):
+            PatchFlowConfig(search_levels=levels)
+    assert PatchFlowConfig(search_levels=(1, 2, 3)).search_levels == (1, 2, 3)
+    with pytest.raises(ValueError, match=r"holds \[2\], not a patch level: with 0 coarse grid\(s\) the patch "
+                                         r"levels are 1 .* to 1"):
+        PatchFlowConfig(coarse_patch_sizes=(), level_scales=(0.25, 1.0), max_iter=(20, 10), level_max_events=(0, 0),
+                        dither=(0.7, 0.7))
+    PatchFlowConfig(coarse_patch_sizes=(), level_scales=(0.25, 1.0), max_iter=(20, 10), level_max_events=(0, 0),
+                    dither=(0.7, 0.7), search_levels=())
 
 
 def test_config_attrs_are_plain():
