@@ -66,7 +66,7 @@ from .patch_model import MODELS, PatchGrid, PatchSampler
 from .patch_scores import constant_patch_scores, patch_scores
 from .smoothness import charbonnier_smoothness
 
-__all__ = ["FlowResult", "PatchFlowConfig", "PatchFlowSolver", "solve_patch_flow"]
+__all__ = ["FlowResult", "PatchFlowConfig", "PatchFlowSolver", "patches_at_flow_bound", "solve_patch_flow"]
 
 _CONTROLLER: ThreadpoolController | None = None
 
@@ -905,6 +905,23 @@ class PatchFlowSolver:
         return FlowResult(float(t0_s), float(t1_s), dense.astype(np.float32),
                           (params / duration).astype(np.float32), loss_before, loss_after, iterations,
                           counter[0], time.perf_counter() - start, "ok", n)
+
+
+def patches_at_flow_bound(patch_flow_px_per_s, t0_s, t1_s, bound_px: float) -> np.ndarray:
+    """(K,) int64: per window, the patches whose flow (either component) reached the solver's bound of
+    ``bound_px`` pixels per window (``PatchFlowConfig.canvas_margin_px``; within 1e-3 px). Such a patch's
+    true flow may be larger than solved: the bound clipped it (DSEC's 100 ms windows near a car's sides).
+    ``patch_flow_px_per_s``: (K, 2, gh, gw) as a result file's extra of that name; NaN (a flagged
+    window's fill) counts as not at the bound."""
+    f = np.asarray(patch_flow_px_per_s, dtype=np.float64)
+    if f.ndim != 4 or f.shape[1] != 2:
+        raise ValueError(f"patch_flow_px_per_s must be (K, 2, gh, gw), got shape {f.shape}")
+    duration = np.asarray(t1_s, dtype=np.float64) - np.asarray(t0_s, dtype=np.float64)
+    if duration.shape != f.shape[:1]:
+        raise ValueError(f"t0_s / t1_s must hold one time per window ({f.shape[0]}), got {duration.shape}")
+    with np.errstate(invalid="ignore"):
+        px = np.abs(f * duration[:, None, None, None]).max(axis=1)  # (K, gh, gw) px per window
+        return np.sum(px >= float(bound_px) - 1e-3, axis=(1, 2)).astype(np.int64)
 
 
 @njit(cache=True, error_model="numpy")

@@ -855,6 +855,24 @@ def _check_solve_args(args) -> None:
                        "--calib ... --rectify)")
 
 
+def _note_flow_at_bound(result, bound_px) -> None:
+    """A note on stderr where ``ok`` windows of a patch-flow result have patches whose flow reached the solver's
+    bound (``canvas_margin_px`` px per window): their flow was clipped there, and the fix is a larger margin."""
+    from cmax.patch_flow import patches_at_flow_bound
+
+    flows = result.extras.get("patch_flow_px_per_s")
+    if flows is None or len(result) == 0:
+        return
+    at = np.where(result.ok, patches_at_flow_bound(flows, result.t0_s, result.t1_s, bound_px), 0)
+    if at.any():
+        k = int(np.flatnonzero(at)[0])
+        print(f"cmax: note: {int(np.count_nonzero(at))} of {int(result.ok.sum())} ok windows have patches whose "
+              f"flow reached the solver's bound of {bound_px:g} px per window (the first, window {k}: {int(at[k])} "
+              f"of {flows[k, 0].size} patches); their flow may be larger than solved. Solve again with a wider "
+              f"bound: --set canvas_margin_px=M (up to 2048; M px of canvas on each side, more time per window)",
+              file=sys.stderr)
+
+
 def _open_input(args):
     """(source, windows, input attrs, note) for the EVENTS argument."""
     path = Path(args.events)
@@ -1080,6 +1098,8 @@ def _run_solve(args) -> int:
     seconds = s["mean_seconds"]
     print("  mean loss reduction " + ("n/a" if np.isnan(reduction) else f"{100 * reduction:.1f} %")
           + "; solver seconds per window " + ("n/a" if np.isnan(seconds) else f"{seconds:.4f}"))
+    if args.method == "patch":
+        _note_flow_at_bound(result, config.canvas_margin_px)
     if args.figure is not None:
         from eval.figures_solve import save_solve_figure
 

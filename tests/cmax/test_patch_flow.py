@@ -12,7 +12,7 @@ from scipy.ndimage import gaussian_filter
 from cmax.events import EventsError, from_arrays, load_npz
 from cmax.loss_kernels import timestamp_images
 from cmax.objectives import iwe
-from cmax.patch_flow import PatchFlowConfig, PatchFlowSolver, solve_patch_flow
+from cmax.patch_flow import PatchFlowConfig, PatchFlowSolver, patches_at_flow_bound, solve_patch_flow
 from cmax.patch_model import PatchGrid
 from cmax.patch_scores import affine_patch_scores, constant_patch_scores, patch_scores
 from cmax.synthetic import make_window
@@ -269,6 +269,39 @@ def test_config_search_levels_must_name_patch_levels():
                         dither=(0.7, 0.7))
     PatchFlowConfig(coarse_patch_sizes=(), level_scales=(0.25, 1.0), max_iter=(20, 10), level_max_events=(0, 0),
                     dither=(0.7, 0.7), search_levels=())
+
+
+def test_patches_at_flow_bound_counts_either_component_per_window():
+    rng = np.random.default_rng(3)
+    f = rng.uniform(-40.0, 40.0, (3, 2, 4, 5))  # px per s
+    t0, t1 = np.array([0.0, 1.0, 2.0]), np.array([0.5, 1.1, 2.2])  # px per window: f times 0.5, 0.1, 0.2
+    f[0, 0, 1, 2] = 20.0  # 10 px per window: at a 10 px bound (u)
+    f[0, 1, 3, 4] = -25.0  # -12.5: beyond it (v)
+    f[2, 1, 0, 0] = 50.0 - 0.001  # 9.9998 px: within 1e-3 of it
+    f[1] = np.nan  # a flagged window's fill
+    naive = [sum(max(abs(f[k, 0, i, j]), abs(f[k, 1, i, j])) * (t1[k] - t0[k]) >= 10.0 - 1e-3
+                 for i in range(4) for j in range(5)) for k in range(3)]
+    got = patches_at_flow_bound(f.astype(np.float32), t0, t1, 10.0)
+    assert got.tolist() == naive and got[1] == 0 and got[0] >= 2 and got[2] >= 1
+    with pytest.raises(ValueError, match=r"must be \(K, 2, gh, gw\), got shape \(3, 4, 5\)"):
+        patches_at_flow_bound(f[:, 0], t0, t1, 10.0)
+    with pytest.raises(ValueError, match=r"one time per window \(3\), got \(2,\)"):
+        patches_at_flow_bound(f, t0[:2], t1[:2], 10.0)
+
+
+def test_a_flow_past_the_bound_is_clipped_to_it_and_counted():
+    """A translation of 8 px per window under a 6 px bound: the solver clips it at the bound, and
+    :func:`patches_at_flow_bound` finds those patches (the 8 px flow itself is not reachable)."""
+    win = make_window("translation", SHAPE, flow=(8.0, -1.0), max_events=20000, seed=2)
+    c = PatchFlowConfig(canvas_margin_px=6, search_range_px=4.0)
+    r = PatchFlowSolver(SHAPE, c).solve(win.events, win.t0_s, win.t1_s)
+    assert r.status == "ok"
+    per_window = r.patch_flow_px_per_s * (win.t1_s - win.t0_s)
+    assert np.abs(per_window).max() <= 6 + 1e-3
+    at = patches_at_flow_bound(r.patch_flow_px_per_s[None], [win.t0_s], [win.t1_s], 6.0)
+    assert at[0] > per_window[0].size // 2  # most patches pressed against it
+    wide = PatchFlowSolver(SHAPE).solve(win.events, win.t0_s, win.t1_s)
+    assert patches_at_flow_bound(wide.patch_flow_px_per_s[None], [win.t0_s], [win.t1_s], 48.0)[0] == 0
 
 
 def test_config_attrs_are_plain():

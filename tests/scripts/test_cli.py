@@ -304,6 +304,27 @@ def test_solve_npz_by_time_with_figure(tmp_path, capsys):
     assert rc == 0 and "(0 solved now, 3 reused)" in stdout
 
 
+def test_solve_notes_patches_whose_flow_reached_the_bound(tmp_path, capsys):
+    """The patch flow is bounded by canvas_margin_px px per window; a window whose motion is faster came back
+    clipped without a word (DSEC's 100 ms windows near a car's sides pass the default 48 px). The events move
+    4.5 px per 30 ms window: a 3 px bound clips them, and the run says so and how to widen it; the default
+    bound gives no note."""
+    npz = _npz(tmp_path)
+    rc, _, err = _run(capsys, npz, "--out", tmp_path / "narrow.h5", "--window-ms", 30, "--set",
+                      "canvas_margin_px=3", "--set", "search_range_px=2")
+    assert rc == 0, err
+    r = read_result(tmp_path / "narrow.h5")
+    px = np.abs(r.extras["patch_flow_px_per_s"] * (r.t1_s - r.t0_s)[:, None, None, None]).max(axis=1)
+    at = (px >= 3 - 1e-3).sum(axis=(1, 2))  # (the naive count)
+    assert at.sum() > 0 and px.max() <= 3 + 1e-3
+    first = int(np.flatnonzero(at)[0])
+    assert (f"cmax: note: {np.count_nonzero(at)} of 3 ok windows have patches whose flow reached the solver's "
+            f"bound of 3 px per window (the first, window {first}: {at[first]} of {px[0].size} patches)") in err
+    assert "--set canvas_margin_px=M" in err
+    rc, _, err = _run(capsys, npz, "--out", tmp_path / "wide.h5", "--window-ms", 30)
+    assert rc == 0 and "reached the solver's bound" not in err
+
+
 def test_solve_npz_by_count_infers_sensor_size(tmp_path, capsys):
     npz = _npz(tmp_path, sensor_size=False)
     out = tmp_path / "r.h5"
