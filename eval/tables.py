@@ -329,11 +329,26 @@ _RENAME = ("; give the evaluations different method names (`cmax evaluate --meth
 
 
 def _windows_evaluated(data: dict) -> int | None:
-    """The windows a metrics file's evaluation went over (its flow figures' count, scored or not)."""
+    """The windows a metrics file's evaluation went over (its flow figures' count, scored or not), less those
+    outside the sequence's evaluated section (``section``: the protocol leaves them out, they are no gap in a
+    cell). A window the result flagged is counted ``pred_not_ok`` wherever it lies, so the windows inside the
+    section are counted from ``windows`` and ``section``; without them, ``n_windows_total`` less the
+    ``outside_section`` count. (All of ``n_windows_total`` was the count: a result solved over the whole of
+    indoor_flying1, every window inside the section scored, was said to be over part of its windows.)"""
+    sec = data.get("section")
+    windows = data.get("windows")
+    if isinstance(sec, dict) and isinstance(windows, list):
+        lo, hi = sec.get("t_start_s"), sec.get("t_end_s")
+        try:
+            return sum(1 for w in windows if lo <= w["t0_s"] and w["t1_s"] <= hi)
+        except (KeyError, TypeError):  # (a file written by hand: the counts below)
+            pass
     for key in ("sequence_metrics", "flow_not_evaluated"):
-        total = (data.get(key) or {}).get("n_windows_total")
+        m = data.get(key) or {}
+        total = m.get("n_windows_total")
         if total is not None:
-            return int(total)
+            outside = (m.get("status_counts") or {}).get("outside_section", 0) if isinstance(sec, dict) else 0
+            return int(total) - int(outside)
     return None
 
 
@@ -419,7 +434,7 @@ def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Resu
                 row.results[(seq, dt)] = (_real(m["aee"], f"{path}: sequence_metrics/aee"),
                                           _real(m["outlier_pct"], f"{path}: sequence_metrics/outlier_pct"))
                 if "n_windows" in m and "n_windows_total" in m:
-                    row.coverage[(seq, dt)] = (int(m["n_windows"]), int(m["n_windows_total"]))
+                    row.coverage[(seq, dt)] = (int(m["n_windows"]), _windows_evaluated(data))
             # a rotation-only result (no linear velocity) gives its row an ARRE and no ARPE
             rotation_only = "egomotion" not in data and (data.get("rotation") or {}).get("arre_rad") is not None
             if "egomotion" in data or rotation_only:

@@ -26,7 +26,7 @@ from eval.evaluate import (
 from eval.metrics import arpe_deg, pose_at, relative_pose
 from eval.mvsec_gt import MvsecGT, write_mvsec_gt
 from eval.protocols import EvaluatedSection, FlowProtocol, get_protocol
-from eval.tables import depth_table, egomotion_table, load_results
+from eval.tables import depth_table, egomotion_table, flow_table, load_results
 
 H, W = 30, 40
 V = np.array([60.0, -30.0])  # GT flow, px/s
@@ -373,6 +373,28 @@ def test_evaluated_section_restricts_windows(seq, tmp_path, monkeypatch):
     assert m["section"]["t_start_s"] == lo and m["section"]["t_end_s"] == hi
     m_all = run(seq, pred, tmp_path / "out2", section="all")
     assert m_all["sequence_metrics"]["n_windows"] == 16
+
+
+def test_windows_outside_the_section_are_no_gap_in_a_table_cell(seq, tmp_path, monkeypatch):
+    """The tables' coverage note counted every window of the result as evaluated, those outside the sequence's
+    evaluated section too: a result of the whole sequence, every window inside the section scored, was said to
+    be over part of its windows ("4 / 16"). A flagged window inside the section is still a gap, and one outside
+    it (counted pred_not_ok, not outside_section) is not."""
+    monkeypatch.setitem(ev_mod.EVALUATED_SECTIONS, "seq", EvaluatedSection("seq", "gt_frames", 2, 6))
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V)
+    m = run(seq, pred, tmp_path / "a" / "out")
+    inside = sum(r["status"] == "ok" for r in m["windows"])
+    assert 0 < inside < 16
+    assert load_results([tmp_path / "a"]).flow[0].coverage == {("seq", 1): (inside, inside)}
+    assert "part of the windows" not in flow_table(load_results([tmp_path / "a"]).flow, sequences=("seq",))
+    lo, hi = seq["gt_ts"][2], seq["gt_ts"][6]
+    ks = [r["k"] for r in m["windows"] if lo <= r["t0_s"] and r["t1_s"] <= hi]
+    status = ["ok"] * 16
+    status[ks[0]] = status[0] = "solver_failed"  # (window 0 lies before the section)
+    assert 0 not in ks
+    pred = make_pred(tmp_path / "p2.h5", seq["data"], 1, lambda k, t0, t1: V, status=status)
+    run(seq, pred, tmp_path / "b" / "out")
+    assert load_results([tmp_path / "b"]).flow[0].coverage == {("seq", 1): (inside - 1, inside)}
 
 
 # ------------------------------------------------------------------------------------- resume, output
