@@ -1214,7 +1214,7 @@ def evaluate_flow(data_path, gt_path, pred_path, dt: int, protocol: str | FlowPr
             outdoor hood cropping and the evaluated section.
         resume: reuse finished windows of an earlier, interrupted run into ``out_dir``.
         progress: tqdm progress bar on stderr.
-        camera: "left" (MVSEC's GT is for the left camera).
+        camera: "left" (MVSEC's GT is for the left camera; another is refused).
         section: "auto" (restrict to :data:`eval.protocols.EVALUATED_SECTIONS` when the sequence has
             one) or "all".
         figures: number of example windows drawn into ``out_dir/figures`` (0: none).
@@ -1238,6 +1238,11 @@ def evaluate_flow(data_path, gt_path, pred_path, dt: int, protocol: str | FlowPr
     dt = int(dt)
     if section not in ("auto", "all"):
         raise EvaluationError(f"section must be 'auto' or 'all', got {section!r}")
+    if camera != "left":
+        # (the GT file's flow, depth and poses are davis/left's, MVSEC's and the simulator's alike: the right
+        # camera's events and result were scored against the left camera's GT, without a word)
+        raise EvaluationError(f"camera must be 'left', got {camera!r}: the ground truth (davis/left/flow_dist, "
+                              "depth and pose) is the left camera's; evaluate a result of the left camera")
     # (a string figures count failed after every window was scored, 2.5 in numpy's linspace, True drew one; a
     # string time_tol_s was a bare TypeError of the frame matching, a NaN or negative one refused every window as
     # "starts at no grayscale frame time")

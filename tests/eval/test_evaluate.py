@@ -375,6 +375,24 @@ def test_evaluated_section_restricts_windows(seq, tmp_path, monkeypatch):
     assert m_all["sequence_metrics"]["n_windows"] == 16
 
 
+def test_the_right_camera_is_refused_its_gt_is_the_left_cameras(tmp_path):
+    """evaluate_flow(camera="right") scored the right camera's events and result against the GT file's
+    davis/left flow (the only GT there is), without a word."""
+    seq = make_sequence(tmp_path)
+    with MvsecData(seq["data"]) as d:
+        cams = {side: {"events": d.events_array(0, d.num_events), "image_raw_ts": d.image_ts, "sensor_size": (H, W)}
+                for side in ("left", "right")}
+    data = write_mvsec_data(tmp_path / "two" / "seq_data.hdf5", cams)
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V, attrs={"method": "toy", "camera": "right"})
+    with pytest.raises(EvaluationError, match="camera must be 'left'.*left camera's"):
+        evaluate_flow(data, seq["gt"], pred, 1, out_dir=tmp_path / "out", progress=False, figures=0, camera="right")
+    assert not (tmp_path / "out").exists()
+    # the left camera's result on the same files is scored
+    left = make_pred(tmp_path / "l.h5", seq["data"], 1, lambda k, t0, t1: V)
+    m = evaluate_flow(data, seq["gt"], left, 1, out_dir=tmp_path / "out", progress=False, figures=0)
+    assert m["sequence_metrics"]["aee"] < 1e-3
+
+
 def test_windows_outside_the_section_are_no_gap_in_a_table_cell(seq, tmp_path, monkeypatch):
     """The tables' coverage note counted every window of the result as evaluated, those outside the sequence's
     evaluated section too: a result of the whole sequence, every window inside the section scored, was said to
