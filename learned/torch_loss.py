@@ -110,7 +110,9 @@ def _per_sample_losses(x: Tensor, y: Tensor, tau: Tensor, pol: Tensor, u: Tensor
         z = touched.view(nref * num, 2 * hw).sum(1).clamp(min=1).to(dtype)
         sq = sq / z
     elif normalize == "soft":  # the soft cell count sum_q S1 / (S1 + eps), differentiated
-        z = (s1 / den).view(nref * num, 2 * hw).sum(1)
+        # over the cells with weight only, as the kernel: a cell without (an event's corner of weight 0, at a
+        # pixel boundary) has den = 1 here, and s1 / 1 gave it a derivative of 1 the kernel's count has not
+        z = torch.where(touched, s1 / den, torch.zeros_like(s1)).view(nref * num, 2 * hw).sum(1)
         sq = sq / torch.where(z > 0, z, torch.ones_like(z))
     return sq.view(nref, num).sum(0)
 

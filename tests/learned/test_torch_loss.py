@@ -75,11 +75,13 @@ def test_batched_random_equal_numba():
     assert loss[1] == 0.0 and (np.delete(loss, 1) > 0).all()
 
 
-@pytest.mark.parametrize("normalize", [True, False])
+@pytest.mark.parametrize("normalize", [True, False, "soft"])
 def test_events_on_pixel_centres_and_boundaries(normalize):
     # integer coordinates (pixel centres of k_b, and the boundaries where floor jumps), zero flow and
     # flows that warp onto integers (tau in {0, 0.5, 1}, u, v in {-2, 0, 2}), the image's last
-    # row / column (their right / lower corner is outside: weight and derivative dropped)
+    # row / column (their right / lower corner is outside: weight and derivative dropped). The soft count's
+    # corner of zero weight (fx = 0) is no cell with weight: it adds nothing to the count's derivative in
+    # either backend (the torch twin's count took it as weight / 1 there, a gradient the kernel has not)
     rng = np.random.default_rng(3)
     n = 120
     x = rng.integers(0, W, n).astype(float)
