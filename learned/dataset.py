@@ -205,22 +205,28 @@ class EventWindowDataset(Dataset):
             r = self._readers[f] = open_event_file(self.files[f], self.camera)
         return r
 
-    def flips(self, index: int) -> tuple[bool, bool]:
-        """(mirror x, mirror y) of sample ``index`` (both False without ``random_flip``)."""
-        if not self.random_flip:
-            return False, False
-        rng = np.random.default_rng([self.seed, self.epoch, int(index), 1])
-        fx, fy = rng.integers(0, 2, size=2)
-        return bool(fx), bool(fy)
-
-    def locate(self, index: int) -> tuple[int, int, tuple[int, int]]:
-        """(file index, first event index, crop origin (x0, y0)) of sample ``index``."""
+    def _position(self, index: int) -> int:
+        """``index`` as a position in ``[0, len)`` (a negative one counts from the end, as a list's)."""
         n = len(self)
         i = int(index)
         if i < 0:
             i += n
         if not 0 <= i < n:
             raise IndexError(f"sample index {index} out of range for {n} samples")
+        return i
+
+    def flips(self, index: int) -> tuple[bool, bool]:
+        """(mirror x, mirror y) of sample ``index`` (both False without ``random_flip``)."""
+        if not self.random_flip:
+            return False, False
+        # (the position, as locate's draws: a negative index was numpy's "expected non-negative integer")
+        rng = np.random.default_rng([self.seed, self.epoch, self._position(index), 1])
+        fx, fy = rng.integers(0, 2, size=2)
+        return bool(fx), bool(fy)
+
+    def locate(self, index: int) -> tuple[int, int, tuple[int, int]]:
+        """(file index, first event index, crop origin (x0, y0)) of sample ``index``."""
+        i = self._position(index)
         f = int(np.searchsorted(self._cum, i, side="right") - 1)
         k = i - int(self._cum[f])
         rng = np.random.default_rng([self.seed, self.epoch, i])

@@ -156,6 +156,11 @@ def test_random_flip_mirrors_events_and_is_seeded(sim_file):
         torch.testing.assert_close(b["volume"], vol)
         assert flipped.flips(i) == (fx, fy)  # the same draw every time
     assert len(seen) > 1
+    # a negative index is the sample counted from the end, flips and all (numpy refused the negative seed)
+    last, again = flipped[len(flipped) - 1], flipped[-1]
+    assert flipped.flips(-1) == flipped.flips(len(flipped) - 1)
+    for key in ("x", "y", "volume", "flipped"):
+        assert torch.equal(again[key], last[key])
 
 
 def test_teacher_flow_follows_crop_and_flips(sim_file, tmp_path):
