@@ -409,7 +409,8 @@ class TrainConfig:
             if cls is TrainConfig:
                 from .train_egodepth import EgoDepthConfig
 
-                if set(unknown) <= {f.name for f in dataclasses.fields(EgoDepthConfig)}:
+                # (not "extra": reserved in both, and not a setting of either; it was named as the other network's)
+                if set(unknown) <= {f.name for f in dataclasses.fields(EgoDepthConfig)} - {"extra"}:
                     hint = " (settings of the egomotion + depth network: cmax train --model egodepth)"
             raise ValueError(f"unknown {cls.__name__} field(s) {unknown}{hint}; known: {sorted(names)}")
         return cls(**values)

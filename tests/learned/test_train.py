@@ -732,6 +732,10 @@ def test_config_from_toml(tmp_path):
     with pytest.raises(ValueError, match=r"\['lambda_outside'\] \(settings of the egomotion \+ depth network: "
                                          r"cmax train --model egodepth\)"):
         TrainConfig.from_toml(path)
+    path.write_text("[train]\nextra = {a = 1}\n")  # reserved, a setting of neither network: not named as the other's
+    with pytest.raises(ValueError, match=r"unknown TrainConfig field\(s\) \['extra'\]; known") as refused:
+        TrainConfig.from_toml(path)
+    assert "egomotion" not in str(refused.value)
     _assert_refused(path, [
         ("crop = 5", "TrainConfig.crop = 5: must be \\(H, W\\), two integers"),
         ('betas = 0.9', "TrainConfig.betas = 0.9: must be two numbers"),
