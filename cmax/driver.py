@@ -443,6 +443,20 @@ def as_windows(windows) -> list[Window]:
     return out
 
 
+def _with_run_settings(attrs: dict, min_events: int, min_window_events: int) -> dict:
+    """``attrs`` with :func:`run_windows`' own settings that change the windows' records, ``min_events`` and
+    ``min_window_events``, where they are not the defaults (1 and 0) or ``attrs`` names them already (as the
+    command line's do): a resume compares them with the rest (the parts of a run with others were reused).
+    DriverError where ``attrs`` names one with another value."""
+    for name, value, default in (("min_events", min_events, 1), ("min_window_events", min_window_events, 0)):
+        if name in attrs:
+            if attrs[name] != value:
+                raise DriverError(f"attrs {name} {attrs[name]!r} differs from the run's {name}={value}")
+        elif value != default:
+            attrs[name] = value
+    return attrs
+
+
 def _normalised(obj):
     try:
         return json.loads(json.dumps(to_jsonable(obj), sort_keys=True))
@@ -599,12 +613,14 @@ def run_windows(solver: Callable, source: EventSource, windows, out: str | os.Pa
         overwrite: replace an existing result (and drop stale parts); otherwise an existing result or
             parts folder is an error.
         progress: show a tqdm progress bar (on stderr).
-        min_events: windows with fewer events are flagged ``too_few_events``.
+        min_events: windows with fewer events are flagged ``too_few_events``. Recorded in the result's
+            attributes (``min_events``) where it is not 1, so that a resume compares it.
         sensor_size: (H, W); must equal ``source.sensor_size`` when given.
         attrs: settings stored with the result (JSON-able; method, solver settings, source, windowing).
         keep_parts: keep the part files after the result is written.
         min_window_events: solve windows holding fewer events on this many events centred on them
-            (see :func:`solve_window`); 0 = off. Recorded in the result's attributes.
+            (see :func:`solve_window`); 0 = off. Recorded in the result's attributes (``min_window_events``)
+            where it is not 0; ``attrs`` that name either with another value are refused.
 
     Returns:
         a :class:`RunReport`.
@@ -635,7 +651,7 @@ def run_windows(solver: Callable, source: EventSource, windows, out: str | os.Pa
         if not 0 <= w.e0 <= w.e1 <= n_events:
             raise DriverError(f"window {i}: event range [{w.e0}, {w.e1}) is not inside the input's "
                               f"{n_events} events")
-    attrs = _normalised(dict(attrs or {}))
+    attrs = _normalised(_with_run_settings(dict(attrs or {}), min_events, int(min_window_events)))
     opened = _open_parts(out, windows, sensor_size, attrs, resume, overwrite, keep_parts, "cmax solve")
     if opened is None:
         return RunReport(out, len(windows), 0, len(windows), time.perf_counter() - start)

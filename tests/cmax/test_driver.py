@@ -488,6 +488,33 @@ def test_existing_output_and_settings_mismatch(tmp_path):
         run_windows(fake_solver, source, windows, tmp_path / "p.h5", resume=True, progress=False)
 
 
+def test_resume_refuses_parts_and_results_of_other_min_events_or_min_window_events(tmp_path):
+    """run_windows' own settings are part of what a resume compares: parts solved with other ``min_events`` or
+    ``min_window_events`` were mixed into the result (and a finished result of others was taken as done)."""
+    ev = _events(2000, 0.1)
+    windows = windows_by_time(ev, 0.01)
+    source = InMemorySource(ev)
+    out = tmp_path / "r.h5"
+    with pytest.raises(KeyboardInterrupt):
+        run_windows(partial(fake_solver, interrupt_at=windows[4].t0_s), source, windows, out, progress=False)
+    for option in ({"min_window_events": 1500}, {"min_events": 300}):
+        with pytest.raises(DriverError, match=f"parts made with other windows or settings .*{next(iter(option))}"):
+            run_windows(fake_solver, source, windows, out, resume=True, progress=False, **option)
+    run_windows(fake_solver, source, windows, out, resume=True, progress=False)
+    assert read_result(out).attrs == {}  # (the defaults are not written)
+    with pytest.raises(DriverError, match="other windows or settings .*min_window_events"):
+        run_windows(fake_solver, source, windows, out, resume=True, progress=False, min_window_events=1500)
+    run_windows(fake_solver, source, windows, out, overwrite=True, progress=False, min_window_events=1500,
+                min_events=3)
+    assert read_result(out).attrs == {"min_window_events": 1500, "min_events": 3}
+    # the command line's attrs name them already; a caller's attrs that say otherwise are refused
+    run_windows(fake_solver, source, windows, out, resume=True, progress=False, min_window_events=1500, min_events=3,
+                attrs={"min_window_events": 1500, "min_events": 3})
+    with pytest.raises(DriverError, match="attrs min_events 5 .* min_events=3"):
+        run_windows(fake_solver, source, windows, tmp_path / "b.h5", progress=False, min_events=3,
+                    attrs={"min_events": 5})
+
+
 def test_bad_input_is_refused(tmp_path):
     ev = _events(500, 0.05)
     source = InMemorySource(ev)
