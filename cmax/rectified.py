@@ -103,6 +103,12 @@ class OnRectifiedGrid:
         """As the wrapped solver (``cmax.driver`` passes ``reference_t0_s`` then)."""
         return bool(getattr(self.solver, "takes_reference_time", False))
 
+    @property
+    def warm_chain(self) -> int:
+        """As the wrapped solver (``EgomotionConfig.warm_chain``: ``cmax.driver`` solves each chain's windows in
+        order and passes ``previous`` then; without it a wrapped warm start was silently off)."""
+        return int(getattr(self.solver, "warm_chain", 0))
+
     def __call__(self, events: Events, t0_s: float, t1_s: float, sensor_size=None, **kwargs):
         return self.solver(self.rectify(events), t0_s, t1_s, sensor_size, **kwargs)
 
@@ -299,6 +305,12 @@ class RectifiedSolver:
     def takes_reference_time(self) -> bool:
         """As the wrapped solver (``cmax.driver`` passes ``reference_t0_s`` then)."""
         return bool(getattr(self.solver, "takes_reference_time", False))
+
+    @property
+    def warm_chain(self) -> int:
+        """As the wrapped solver (``EgomotionConfig.warm_chain``: ``cmax.driver`` solves each chain's windows in
+        order and passes ``previous`` then; without it a wrapped warm start was silently off)."""
+        return int(getattr(self.solver, "warm_chain", 0))
 
     def __call__(self, events: Events, t0_s: float, t1_s: float, sensor_size=None, **kwargs):
         # (the raw sensor's size is asked of the raw grid; the solver gets the canvas's)

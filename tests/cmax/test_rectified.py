@@ -367,3 +367,59 @@ def test_on_rectified_grid_hands_the_solver_rectified_events():
     np.testing.assert_array_equal(seen["y"], [-0.5, 1.5, 6.5])
     assert seen["size"] == (h, w) and seen["kwargs"] == {"reference_t0_s": 0.0}
     assert not wrapped.takes_reference_time
+
+
+@dataclasses.dataclass
+class _WarmResult:
+    flow_px_per_s: np.ndarray
+    loss_before: float = 1.0
+    loss_after: float = 0.5
+    iterations: int = 1
+    seconds: float = 0.0
+    status: str = "ok"
+    num_events: int = 0
+    extras: dict = dataclasses.field(default_factory=dict)
+
+    def extra_arrays(self) -> dict:
+        return dict(self.extras)
+
+
+class _WarmSolver:
+    """A warm-start solver (``warm_chain`` 2): its extra ``seen_previous`` says which window's answer it was
+    handed as ``previous`` (-1: none), its ``window`` which window it solved."""
+
+    warm_chain = 2
+
+    def __call__(self, events, t0_s, t1_s, sensor_size, previous=None):
+        seen = -1.0 if previous is None else float(previous.extras["window"][0])
+        return _WarmResult(np.zeros((2, *sensor_size), np.float32),
+                           extras={"window": np.array([t0_s]), "seen_previous": np.array([seen])})
+
+
+@pytest.mark.parametrize("wrapper", ["RectifiedSolver", "OnRectifiedGrid"])
+def test_the_rectifying_wrappers_keep_the_warm_start(tmp_path, wrapper):
+    """A solver with a warm start (``--warm-start L``) wrapped to see rectified events (``--rectify``) was
+    solved without it: the wrappers did not say the solver's ``warm_chain``, so the driver handed no window its
+    predecessor's answer (every ``warm_start_won`` -1), while the result's settings named the warm start."""
+    from cmax.driver import InMemorySource, Window, run_windows
+    from cmax.events import from_arrays
+    from cmax.rectified import OnRectifiedGrid
+    from cmax.result_file import read_result
+
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float64)
+    n = 400
+    ev = from_arrays(np.arange(n) % W, np.arange(n) % H, np.linspace(0.0, 0.4, n), np.ones(n), (H, W),
+                     time_unit="s")
+
+    def rectify(events):
+        return events
+
+    solver = (RectifiedSolver(_WarmSolver(), rectify, xx, yy) if wrapper == "RectifiedSolver"
+              else OnRectifiedGrid(_WarmSolver(), rectify))
+    windows = [Window(0.1 * k, 0.1 * (k + 1), 100 * k, 100 * (k + 1)) for k in range(4)]
+    out = tmp_path / "r.h5"
+    run_windows(solver, InMemorySource(ev), windows, out, progress=False)
+    r = read_result(out)
+    # each chain's second window is handed its first's answer, each chain's first none
+    np.testing.assert_array_equal(r.extras["seen_previous"][:, 0], [-1.0, 0.0, -1.0, 0.2])
+    assert solver.warm_chain == 2
