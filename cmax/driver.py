@@ -513,11 +513,15 @@ def _open_parts(out: Path, windows: list[Window], sensor_size, attrs: dict, resu
             unreadable = exc
         if done is not None:
             # (what was done to the finished file afterwards, e.g. cmax solve --smooth-velocity, is no setting)
+            # the windows' times and, where the file has them, their event ranges (as the parts' manifest: the
+            # same times on other events, an input replaced, are other windows)
+            ranges = done.event_i0 is not None and done.event_i1 is not None
+            old_windows = zip(done.t0_s.tolist(), done.t1_s.tolist(), *(
+                (done.event_i0.tolist(), done.event_i1.tolist()) if ranges else ()), strict=True)
             old = {"attrs": {k: v for k, v in done.attrs.items() if k != POST_PROCESSING_KEY},
-                   "sensor_size": list(done.sensor_size),
-                   "windows": [[a, b] for a, b in zip(done.t0_s.tolist(), done.t1_s.tolist(), strict=True)]}
+                   "sensor_size": list(done.sensor_size), "windows": [list(w) for w in old_windows]}
             new = {"attrs": attrs, "sensor_size": list(sensor_size),
-                   "windows": [[w.t0_s, w.t1_s] for w in windows]}
+                   "windows": [[w.t0_s, w.t1_s, w.e0, w.e1] if ranges else [w.t0_s, w.t1_s] for w in windows]}
             if old == new:
                 if parts.exists() and not keep_parts:
                     shutil.rmtree(parts)

@@ -22,6 +22,7 @@ from cmax.driver import (
     parts_dir_for,
     run_windows,
     solve_window,
+    windows_at,
     windows_by_count,
     windows_by_time,
 )
@@ -513,6 +514,22 @@ def test_resume_refuses_parts_and_results_of_other_min_events_or_min_window_even
     with pytest.raises(DriverError, match="attrs min_events 5 .* min_events=3"):
         run_windows(fake_solver, source, windows, tmp_path / "b.h5", progress=False, min_events=3,
                     attrs={"min_events": 5})
+
+
+def test_resume_of_a_finished_result_compares_the_windows_event_ranges(tmp_path):
+    """A finished result was taken as done where only its windows' times matched: solved again with the same
+    windows' times on other events (an input file replaced: a sequence simulated again with another seed keeps
+    its frame times), a resume reused it, while an unfinished run's parts are refused for the same change."""
+    ev, other = _events(2000, 0.1, seed=0), _events(3000, 0.1, seed=1)
+    spans = [(100.0 + 0.01 * k, 100.0 + 0.01 * (k + 1)) for k in range(10)]
+    out = tmp_path / "r.h5"
+    run_windows(fake_solver, InMemorySource(ev), windows_at(ev, spans), out, progress=False)
+    again = windows_at(other, spans)
+    assert [(w.t0_s, w.t1_s) for w in again] == spans
+    with pytest.raises(DriverError, match=r"other windows or settings \(differences: windows\)"):
+        run_windows(fake_solver, InMemorySource(other), again, out, resume=True, progress=False)
+    report = run_windows(fake_solver, InMemorySource(ev), windows_at(ev, spans), out, resume=True, progress=False)
+    assert report.computed == 0 and report.reused == 10
 
 
 def test_bad_input_is_refused(tmp_path):
