@@ -23,7 +23,10 @@ stereo-egomotion --window-events N --calib C`` per data file, no ground truth): 
 holds ``teacher_disparity`` (1, h, w) float32, the classical stereo solver's metric inverse depth of
 the sample's window (``inverse_depth``, 1/m) as left-camera disparity ``fx b rho`` in px over the crop,
 NaN where the solver gave none (a window it flagged, or no finite depth; a ``no_motion_depth`` window, in
-which the monocular solve found no motion, has the matched depth all the same and gives it). Used by
+which the monocular solve found no motion, has the matched depth all the same and gives it). A result
+file's ``inverse_depth`` is on the raw pixel grid, as the raw camera's z (``cmax solve --rectify`` maps it
+back there: :class:`cmax.rectified.RectifiedSolver`); where the events are rectified, ``teacher_grid``
+(:class:`TeacherOnRectifiedGrid`) carries it onto the rectified grid first. Used by
 :func:`learned.egodepth_loss.disparity_teacher_loss`. Where the teacher file also holds the solver's
 metric motion (``angular_velocity_rad_per_s``, ``linear_velocity`` [m/s], as every stereo solve writes),
 the sample holds ``teacher_pose`` (6,) float32 too: that motion over the sample's span ``t1 - t0`` in the
@@ -61,7 +64,7 @@ from .dataset import EventWindowDataset, _check_teacher, check_event_sample, col
 from .egodepth_geometry import crop_intrinsics, relative_motion_to_pose
 from .volume import event_volume
 
-__all__ = ["StereoEventWindowDataset", "check_stereo_file", "collate_stereo_windows"]
+__all__ = ["StereoEventWindowDataset", "TeacherOnRectifiedGrid", "check_stereo_file", "collate_stereo_windows"]
 
 
 GAP_BIN_S = 1.0
@@ -188,6 +191,10 @@ class StereoEventWindowDataset(Dataset):
         max_sync_offset_s: of their event rates (:func:`check_stereo_file`).
         teacher_files: optional, one stereo-egomotion result file per data file (see the module
             docstring).
+        teacher_grid: with ``rectify`` and ``teacher_files``, required: a callable taking a teacher window's
+            (H, W) raw-grid inverse depth to the rectified grid's (:class:`TeacherOnRectifiedGrid`). (Without
+            it the raw grid's depth was cropped at the rectified crop's origin: on MVSEC's lenses a teacher
+            shifted by several pixels, by more towards the corners.)
     """
 
     def __init__(self, files: str | os.PathLike | Sequence[str | os.PathLike], left_camera: PinholeCamera,
@@ -196,7 +203,8 @@ class StereoEventWindowDataset(Dataset):
                  right_files: Sequence[str | os.PathLike] | None = None,
                  rectify: Mapping[str, Callable] | None = None, max_time_offset_s: float = 0.1,
                  max_sync_offset_s: float = SYNC_TOLERANCE_S,
-                 teacher_files: Sequence[str | os.PathLike] | None = None) -> None:
+                 teacher_files: Sequence[str | os.PathLike] | None = None,
+                 teacher_grid: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
         if isinstance(files, (str, os.PathLike)):
             files = [files]
         files = [Path(f) for f in files]
@@ -211,6 +219,12 @@ class StereoEventWindowDataset(Dataset):
                              f"{right_camera.baseline_m}")
         if rectify is not None and set(rectify) != {"left", "right"}:
             raise ValueError(f"rectify must map 'left' and 'right' to callables, got keys {sorted(rectify)}")
+        if rectify is not None and teacher_files is not None and teacher_grid is None:
+            raise ValueError("StereoEventWindowDataset: teacher_files with rectify need teacher_grid: a result file's "
+                             "inverse_depth is on the raw pixel grid, the rectified events on another "
+                             "(learned.stereo_dataset.TeacherOnRectifiedGrid of the left camera's calibration)")
+        if teacher_grid is not None and not callable(teacher_grid):
+            raise TypeError(f"teacher_grid must be callable, got {type(teacher_grid).__name__}")
         for lf, rf in zip(files, right, strict=True):
             if not lf.exists():
                 raise FileNotFoundError(f"StereoEventWindowDataset: {lf}: no such file")
@@ -245,6 +259,7 @@ class StereoEventWindowDataset(Dataset):
                 self._teacher_motion.append(motion)
         self.left_camera, self.right_camera = left_camera, right_camera
         self.rectify = None if rectify is None else dict(rectify)
+        self.teacher_grid = teacher_grid
         self._readers: dict[tuple[str, int], MvsecData] = {}
         self._pid = None
 
@@ -319,7 +334,10 @@ class StereoEventWindowDataset(Dataset):
             k = int(index if index >= 0 else index + len(self)) - int(self.left._cum[f])
             x0, y0 = origin
             ch, cw = self.crop
-            rho = read_window_array(self.teacher_files[f], "inverse_depth", k)[y0:y0 + ch, x0:x0 + cw]
+            rho = read_window_array(self.teacher_files[f], "inverse_depth", k)
+            if self.teacher_grid is not None:  # (the raw grid's depth onto the rectified events' grid)
+                rho = self.teacher_grid(rho)
+            rho = rho[y0:y0 + ch, x0:x0 + cw]
             with np.errstate(invalid="ignore"):
                 good = np.isfinite(rho) & (rho >= 0) & bool(self._teacher_ok[f][k])
                 disp = np.where(good, np.float32(lc.fx * rc.baseline_m) * rho, np.float32(np.nan))
@@ -346,6 +364,40 @@ class StereoEventWindowDataset(Dataset):
         return (f"StereoEventWindowDataset({len(self.files)} files, {len(self)} samples, num_events="
                 f"{self.left.num_events}, crop={self.crop}, num_bins={self.num_bins}, baseline_m="
                 f"{self.right_camera.baseline_m})")
+
+
+class TeacherOnRectifiedGrid:
+    """A depth teacher's (H, W) inverse depth on the raw pixel grid, as the raw camera's z (what ``cmax solve``
+    writes, ``--rectify`` or not), carried onto the rectified grid of the calibration ``cal``
+    (:class:`eval.calibration.CameraCalibration`, the left camera: rectification and projection needed), as
+    the rectified camera's z: at each rectified pixel ``q``, the raw field bilinear at its raw position
+    (:func:`eval.calibration.rectified_to_raw`), times ``Z_raw / Z_rect`` of the point seen there
+    (:func:`eval.calibration.raw_depth_ratio` at ``q``; ``1 / Z_rect = (1 / Z_raw) Z_raw / Z_rect``). NaN where
+    ``q``'s raw position lies off the raw image. The inverse of :class:`cmax.rectified.RectifiedSolver`'s
+    mapping (which reads the rectified field at ``raw_to_rectified(p)``), up to the bilinear samplings and
+    the calibration's maps' own rounding; the identity on the simulator's pinhole."""
+
+    def __init__(self, cal) -> None:
+        from eval.calibration import raw_depth_ratio, rectified_to_raw
+
+        h, w = cal.sensor_size
+        ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
+        rx, ry = rectified_to_raw(cal, xs, ys)
+        with np.errstate(invalid="ignore"):
+            self.inside = np.isfinite(rx) & np.isfinite(ry) & (rx >= 0) & (rx <= w - 1) & (ry >= 0) & (ry <= h - 1)
+        self.raw_x = np.where(self.inside, rx, 0.0)
+        self.raw_y = np.where(self.inside, ry, 0.0)
+        self.ratio = raw_depth_ratio(cal, xs, ys)  # Z_raw / Z_rect of the point that rectified pixel sees
+        self.shape = (int(h), int(w))
+
+    def __call__(self, rho_raw) -> np.ndarray:
+        from cmax.rectified import sample_bilinear
+
+        rho = np.asarray(rho_raw, dtype=np.float64)
+        if rho.shape != self.shape:
+            raise ValueError(f"a teacher inverse depth of shape {rho.shape} for a calibration of {self.shape} (H, W)")
+        out = sample_bilinear(rho, self.raw_x, self.raw_y) * self.ratio
+        return np.where(self.inside, out, np.nan).astype(np.float32)
 
 
 def collate_stereo_windows(samples: Sequence[dict]) -> dict:

@@ -100,7 +100,7 @@ from ._checks import is_number
 from .egodepth_loss import STEREO_RESOLUTIONS, disparity_teacher_loss, egodepth_loss, pose_teacher_loss
 from .egodepth_network import EgoDepthNet
 from .network import WIDTHS
-from .stereo_dataset import StereoEventWindowDataset, collate_stereo_windows
+from .stereo_dataset import StereoEventWindowDataset, TeacherOnRectifiedGrid, collate_stereo_windows
 from .train import (
     KNOWN_FORMATS,
     MAX_BATCH_TENSOR_BYTES,
@@ -363,6 +363,13 @@ def _rectifiers(camchain: Path) -> dict:
             "right": partial(rectify_events, map_x=maps.right_x, map_y=maps.right_y)}
 
 
+def _teacher_grid(camchain: Path):
+    """The depth teachers' raw-grid inverse depth onto the rectified events' grid (the left camera's)."""
+    from eval.calibration import read_camera
+
+    return TeacherOnRectifiedGrid(read_camera(camchain, "cam0"))
+
+
 def _camera_dict(cam: PinholeCamera) -> dict:
     return {"fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy, "baseline_m": cam.baseline_m,
             "sensor_size": list(cam.sensor_size)}
@@ -425,7 +432,8 @@ def _train_egodepth(config: EgoDepthConfig, data_files, run_dir: Path, resume: b
                                            random_crop=config.random_crop, random_start=config.random_start,
                                            rectify=rectify, max_time_offset_s=config.max_time_offset_s,
                                            max_sync_offset_s=config.max_sync_offset_s,
-                                           teacher_files=config.teacher_files if teachers else None)
+                                           teacher_files=config.teacher_files if teachers else None,
+                                           teacher_grid=_teacher_grid(camchain) if teachers and rectify else None)
     except CameraError as exc:
         raise CameraError(f"calibration {camchain}: {exc}") from exc
     if config.pose_teacher_weight > 0:  # (else pose_teacher_loss's KeyError at the first step)

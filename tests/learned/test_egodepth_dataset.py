@@ -14,7 +14,12 @@ import torch
 from cmax.camera import PinholeCamera
 from cmax.mvsec import MvsecData, MvsecFormatError, write_mvsec_data
 from eval.calibration import CalibrationError, read_camchain, write_camchain
-from learned.stereo_dataset import StereoEventWindowDataset, check_stereo_file, collate_stereo_windows
+from learned.stereo_dataset import (
+    StereoEventWindowDataset,
+    TeacherOnRectifiedGrid,
+    check_stereo_file,
+    collate_stereo_windows,
+)
 from learned.train_egodepth import load_stereo_cameras
 from tests.learned._egodepth_data import CROP, depth_teacher_file, small_stereo_sequence
 
@@ -221,6 +226,55 @@ def test_depth_teacher_follows_the_crop_and_skips_flagged_windows(seq, tmp_path)
         _dataset(seq, teacher_files=[teacher, teacher])
     with pytest.raises(ValueError, match="num_events=900"):
         _dataset(seq, num_events=900, teacher_files=[teacher])
+
+
+def test_teacher_on_rectified_grid_is_the_rectified_cameras_inverse_depth_of_a_plane():
+    """A result file's inverse depth is on the raw grid, as the raw camera's z; rectified events need it on
+    the rectified grid, as the rectified camera's z (the dataset cropped the raw one at the rectified crop's
+    origin). A plane n . X = d seen through MVSEC's fisheye and a rectifying turn: each camera's inverse depth
+    in closed form (raw pixel p: n . (undistort(p), 1) / d; rectified pixel q: n . (R^T K_rect^-1 q) / d)."""
+    from eval.calibration import MVSEC_INDOOR_FLYING_LEFT, CameraCalibration, undistort_equidistant
+
+    h, w = 90, 120
+    turn = np.deg2rad(2.0)
+    rot = np.array([[np.cos(turn), 0.0, np.sin(turn)], [0.0, 1.0, 0.0], [-np.sin(turn), 0.0, np.cos(turn)]])
+    k_rect = np.array([[35.0, 0.0, 58.0], [0.0, 35.0, 46.0], [0.0, 0.0, 1.0]])  # (wider: corners off the raw image)
+    cal = CameraCalibration((62.0, 62.0, 60.0, 44.0), "equidistant", MVSEC_INDOOR_FLYING_LEFT.distortion_coeffs,
+                            (w, h), rot, np.hstack([k_rect, np.zeros((3, 1))]))
+    n, d = np.array([0.2, -0.1, 1.0]), 3.0
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
+    xn, yn = undistort_equidistant((xs - 60.0) / 62.0, (ys - 44.0) / 62.0, cal.distortion_coeffs)
+    rho_raw = (n[0] * xn + n[1] * yn + n[2]) / d
+    ray = np.einsum("ij,jhw->ihw", rot.T @ np.linalg.inv(k_rect), np.stack([xs, ys, np.ones_like(xs)]))
+    want = np.einsum("i,ihw->hw", n, ray) / d
+    got = TeacherOnRectifiedGrid(cal)(rho_raw)
+    inside = np.isfinite(got)
+    assert got.dtype == np.float32 and 0.6 < inside.mean() < 1.0  # (the corners see beyond the raw image)
+    np.testing.assert_allclose(got[inside], want[inside], rtol=2e-3)
+    assert np.nanmax(np.abs(rho_raw / want - 1.0)) > 0.02  # the raw grid as it was: off by more than that
+    with pytest.raises(ValueError, match=r"shape \(90, 121\) for a calibration of \(90, 120\)"):
+        TeacherOnRectifiedGrid(cal)(np.zeros((90, 121)))
+
+
+def test_rectified_events_take_the_teacher_through_teacher_grid(seq, tmp_path):
+    from functools import partial
+
+    from eval.calibration import calibration_maps, rectify_events
+
+    paths, left, right = seq
+    teacher, _, rho = depth_teacher_file(paths, tmp_path, 800)
+    maps = calibration_maps(paths["camchain"], need_right=True)
+    rect = {"left": partial(rectify_events, map_x=maps.left_x, map_y=maps.left_y),
+            "right": partial(rectify_events, map_x=maps.right_x, map_y=maps.right_y)}
+    with pytest.raises(ValueError, match=r"teacher_files with rectify need teacher_grid: a result file's "
+                                         r"inverse_depth is on the raw pixel grid"):
+        _dataset(seq, teacher_files=[teacher], rectify=rect)
+    ds = _dataset(seq, random_crop=True, teacher_files=[teacher], rectify=rect,
+                  teacher_grid=lambda r: np.roll(r, 3, axis=1))  # (a grid change the crop must come after)
+    s = ds[2]
+    x0, y0 = s["left"]["crop_origin"].tolist()
+    want = left.fx * right.baseline_m * np.roll(rho[2], 3, axis=1)[y0:y0 + CROP[0], x0:x0 + CROP[1]]
+    np.testing.assert_allclose(s["teacher_disparity"].numpy()[0], want, rtol=1e-6)
 
 
 def test_pose_teacher_is_the_solvers_motion_over_the_sample_span(seq, tmp_path):

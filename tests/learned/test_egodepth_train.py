@@ -193,6 +193,20 @@ def test_depth_teacher_term_is_logged_and_weighted_while_it_lasts(seq, cfg, tmp_
                        progress=False)
 
 
+def test_a_depth_teacher_trains_with_rectified_events(seq, cfg, tmp_path):
+    """rectify = true with a teacher: the trainer hands the dataset the teacher's way onto the rectified grid
+    (the dataset refuses the pair without it); on the simulator's pinhole that way is the identity, so the
+    teacher term of the first step is the unrectified run's."""
+    teacher, _, _ = depth_teacher_file(seq, tmp_path, BASE["num_events"])
+    c = dataclasses.replace(cfg, steps=1, teacher_files=(str(teacher),), teacher_weight=1.0, teacher_steps=2)
+    train_egodepth(dataclasses.replace(c, rectify=True), seq["data"], tmp_path / "rect", progress=False)
+    train_egodepth(c, seq["data"], tmp_path / "raw", progress=False)
+    rect, raw = _rows(tmp_path / "rect" / "metrics.csv"), _rows(tmp_path / "raw" / "metrics.csv")
+    col = rect[0].index("teacher")
+    assert float(rect[1][col]) > 0
+    assert float(rect[1][col]) == pytest.approx(float(raw[1][col]), rel=1e-3)
+
+
 def test_pose_teacher_term_is_logged_and_weighted_while_it_lasts(seq, cfg, tmp_path):
     teacher, _, _ = depth_teacher_file(seq, tmp_path, BASE["num_events"])
     c = dataclasses.replace(cfg, steps=3, teacher_files=(str(teacher),), pose_teacher_weight=3.0, teacher_steps=3)
