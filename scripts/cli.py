@@ -1542,6 +1542,21 @@ def _add_train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help=_NO_PROGRESS_HELP)
 
 
+def _override(config, option: str, **changes):
+    """``dataclasses.replace(config, **changes)`` for a command-line override; a value the config refuses is
+    said as the ``option`` the user gave (e.g. ``"--threads 100000"``), not as the config field it sets (the
+    config's own message, ``TrainConfig.threads = 100000: ...``, is for a value of a config file)."""
+    try:
+        return dataclasses.replace(config, **changes)
+    except (ValueError, TypeError) as exc:
+        message = str(exc)
+        for name, value in changes.items():  # the field's own check: its reason only (the option says the value)
+            prefix = f"{type(config).__name__}.{name} = {value!r}: "
+            if message.startswith(prefix):
+                raise CliError(f"{option}: {message[len(prefix):]}") from exc
+        raise CliError(f"{option}: {message}") from exc  # (another field's check, failed by the new value)
+
+
 def _run_train(args) -> int:
     import json
 
@@ -1557,7 +1572,10 @@ def _run_train(args) -> int:
     )
 
     if args.steps is not None and args.steps < 1:
-        raise CliError(f"--steps must be >= 1, got {args.steps}")
+        raise CliError(f"--steps {args.steps}: must be >= 1 (total optimiser steps)")
+    if args.threads is not None and args.threads < 1:
+        raise CliError(f"--threads {args.threads}: must be >= 1 (torch threads; omit it for torch's default, one "
+                       "per core)")
     _out_folder(args.out)
     _out_file(args.export, "--export", "flownet.pt")
     if args.export is not None and Path(args.export).resolve() == (Path(args.out) / CHECKPOINT_NAME).resolve():
@@ -1599,22 +1617,24 @@ def _run_train(args) -> int:
         else:
             config = config_cls()
         if args.steps is not None:
-            config = dataclasses.replace(config, steps=int(args.steps))
+            config = _override(config, f"--steps {args.steps}", steps=int(args.steps))
         if args.calib is not None:
-            config = dataclasses.replace(config, calib=str(args.calib))
+            config = _override(config, f"--calib {args.calib}", calib=str(args.calib))
         if args.val is not None:
             for path in args.val:
                 if not Path(path).is_file():
                     raise CliError(f"--val {path}: no such file")
-            config = dataclasses.replace(config, val_data=str(args.val[0]), val_gt=str(args.val[1]))
+            config = _override(config, f"--val {args.val[0]} {args.val[1]}", val_data=str(args.val[0]),
+                               val_gt=str(args.val[1]))
         if args.threads is not None:
-            config = dataclasses.replace(config, threads=int(args.threads))
+            config = _override(config, f"--threads {args.threads}", threads=int(args.threads))
         if args.init is not None:
-            config = dataclasses.replace(config, init_checkpoint=str(args.init))
+            config = _override(config, f"--init {args.init}", init_checkpoint=str(args.init))
         if args.teacher is not None:
             if len(args.teacher) != len(args.data):
                 raise CliError(f"--teacher needs one file per --data file ({len(args.data)}), got {len(args.teacher)}")
-            config = dataclasses.replace(config, teacher_files=tuple(str(t) for t in args.teacher))
+            config = _override(config, "--teacher " + " ".join(str(t) for t in args.teacher),
+                               teacher_files=tuple(str(t) for t in args.teacher))
             weights = [n for n in ("teacher_weight", "pose_teacher_weight") if hasattr(config, n)]
             if not any(getattr(config, n) > 0 for n in weights):
                 raise CliError(f"--teacher is given but the config's {' and '.join(weights)} "

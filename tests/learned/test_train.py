@@ -810,10 +810,10 @@ def test_absurd_sizes_are_named_with_their_bound(tmp_path, capsys):
         EgoDepthConfig(num_bins=10 ** 7)
     assert main(["train", "--data", str(path), "--out", str(tmp_path / "run"), "--threads", "100000",
                  "--no-progress"]) == 2
-    assert "TrainConfig.threads = 100000: must be at most 1024" in capsys.readouterr().err
+    assert "--threads 100000: must be at most 1024" in capsys.readouterr().err
     assert main(["train", "--data", str(path), "--out", str(tmp_path / "run"), "--steps", str(10 ** 10),
                  "--no-progress"]) == 2
-    assert "TrainConfig.steps = 10000000000: must be at most 1000000000" in capsys.readouterr().err
+    assert "--steps 10000000000: must be at most 1000000000" in capsys.readouterr().err
     assert not (tmp_path / "run").exists()
 
 

@@ -252,3 +252,24 @@ def test_bad_input(sim, tmp_path, capsys):
                      tmp_path / "p.h5", "--no-progress")
     assert rc == 2 and "not a torch checkpoint" in err and "it is an HDF5 file" in err and "KeyError" not in err
     assert not (tmp_path / "p.h5").exists()
+
+
+def test_a_refused_override_names_its_option(tmp_path, capsys):
+    """A command-line override the config refuses was said as the config field (``TrainConfig.threads = 0:
+    must be None (torch's default) ...``), naming no option the user gave; a config file's value still is."""
+    data = tmp_path / "x_data.hdf5"  # (refused before the data are read)
+    data.write_bytes(b"")
+    base = ["train", "--data", data, "--out", tmp_path / "run", "--no-progress"]
+    for option, said in ((["--threads", 0], "--threads 0: must be >= 1"),
+                         (["--threads", 100000], "--threads 100000: must be at most 1024"),
+                         (["--steps", 0], "--steps 0: must be >= 1"),
+                         (["--steps", 10 ** 10], "--steps 10000000000: must be at most 1000000000"),
+                         (["--model", "egodepth", "--val", data, data],
+                          f"--val {data} {data}: validation during training is a flow-network feature")):
+        rc, _, err = cli(capsys, *base, *option)
+        assert rc == 2 and said in err and "Config." not in err, err
+    cfg = tmp_path / "cfg.toml"
+    cfg.write_text("threads = 0\n")
+    rc, _, err = cli(capsys, *base, "--config", cfg)
+    assert rc == 2 and "cfg.toml: TrainConfig.threads = 0: must be None" in err
+    assert not (tmp_path / "run").exists()
