@@ -331,6 +331,9 @@ class TrainConfig:
             bad("backend", "must be 'auto', 'numba' or 'torch'")
         if not isinstance(self.device, str):  # (torch took 5 for cuda:5, and named neither the field nor the file)
             bad("device", "must be a torch device name: 'cpu', 'cuda', 'cuda:N' or 'mps'")
+        why = device_name_problem(self.device)  # (here, not at train time: a config file's value is named with it)
+        if why is not None:
+            bad("device", why)
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed < 2 ** 32:
             bad("seed", "must be an integer in [0, 2**32) (numpy's global seed takes no more)")
         if isinstance(self.num_workers, bool) or not isinstance(self.num_workers, int) or self.num_workers < 0:
@@ -805,23 +808,32 @@ def data_fingerprint(data_files) -> list[list]:
     return [[Path(f).name, Path(f).stat().st_size if Path(f).is_file() else None] for f in files]
 
 
-def check_device(device: str, config_name: str = "TrainConfig") -> None:
-    """ValueError where the config's ``device`` cannot run here (CUDA on a torch or machine without it);
-    ``config_name``: the config class the message names."""
+def device_name_problem(device: str) -> str | None:
+    """Why ``device`` is not a device a config may name (not a torch device name, or not CPU, CUDA or MPS),
+    or None; whether this machine has it is :func:`check_device`'s question."""
     try:
         dev = torch.device(device)
     except (RuntimeError, TypeError) as exc:
-        raise ValueError(f"device {device!r} is not a torch device ({exc})") from exc
+        return f"not a torch device ({exc}); use \"cpu\", \"cuda\" (\"cuda:N\": GPU N) or \"mps\""
     if dev.type not in ("cpu", "cuda", "mps"):  # (a "meta" device trained nothing and failed in torch's words)
-        raise ValueError(f"{config_name}.device = {device!r}: must be \"cpu\", \"cuda\" (\"cuda:N\": GPU N) or \"mps\"")
+        return "must be \"cpu\", \"cuda\" (\"cuda:N\": GPU N) or \"mps\""
+    return None
+
+
+def check_device(device: str, config_name: str = "TrainConfig") -> None:
+    """ValueError where the config's ``device`` cannot run here (CUDA on a torch or machine without it);
+    ``config_name``: the config class the message names (``TrainConfig.device = 'cuda': ...``)."""
+    field = f"{config_name}.device = {device!r}"
+    why = device_name_problem(device)
+    if why is not None:
+        raise ValueError(f"{field}: {why}")
+    dev = torch.device(device)
     if dev.type == "mps" and not torch.backends.mps.is_available():
-        raise ValueError(f"device {device!r}: this torch ({torch.__version__}) has no MPS device here; "
-                         "use device = \"cpu\"")
+        raise ValueError(f"{field}: this torch ({torch.__version__}) has no MPS device here; use device = \"cpu\"")
     if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"device {device!r}: this torch ({torch.__version__}) has no CUDA device here; "
-                         "use device = \"cpu\"")
+        raise ValueError(f"{field}: this torch ({torch.__version__}) has no CUDA device here; use device = \"cpu\"")
     if dev.type == "cuda" and dev.index is not None and dev.index >= torch.cuda.device_count():
-        raise ValueError(f"device {device!r}: this machine has {torch.cuda.device_count()} CUDA device(s), "
+        raise ValueError(f"{field}: this machine has {torch.cuda.device_count()} CUDA device(s), "
                          f"cuda:0 to cuda:{torch.cuda.device_count() - 1}")
 
 
@@ -963,7 +975,7 @@ def train(config: TrainConfig, data_files: str | os.PathLike | Sequence[str | os
     rank, world = distributed_rank_world()
     if rank > 0:  # the other processes keep their own (identical) checkpoints and logs out of the way
         run_dir = run_dir / f"rank{rank}"
-    check_device(config.device)
+    check_device(config.device, type(config).__name__)
     with run_lock(run_dir):  # one trainer per run folder, from the resume check to the last checkpoint
         summary = _train(config, data_files, run_dir, resume, progress, arch, rank, world)
         return export_under_lock(summary, export, rank)

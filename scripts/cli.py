@@ -1566,6 +1566,7 @@ def _run_train(args) -> int:
         CheckpointError,
         TrainConfig,
         TrainingError,
+        check_device,
         load_checkpoint,
         resolve_paths,
         train,
@@ -1616,6 +1617,12 @@ def _run_train(args) -> int:
             config = config_cls.from_dict(own["config"])
         else:
             config = config_cls()
+        source = args.config if args.config is not None else saved if args.resume and saved.is_file() else None
+        if source is not None:  # (a device this machine lacks, said with the file that names it; train() says it
+            try:                # without)
+                check_device(config.device, config_cls.__name__)
+            except ValueError as exc:
+                raise CliError(f"{source}: {exc}") from exc
         if args.steps is not None:
             config = _override(config, f"--steps {args.steps}", steps=int(args.steps))
         if args.calib is not None:

@@ -428,9 +428,31 @@ def test_a_device_other_than_cpu_or_an_existing_gpu_is_named(sim_file, tmp_path,
         train(dataclasses.replace(CFG, device="meta"), sim_file, tmp_path / "m", progress=False)
     monkeypatch.setattr(torch.cuda, "is_available", lambda: True)  # a machine of two GPUs, asked for a third
     monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
-    with pytest.raises(ValueError, match="device 'cuda:2': this machine has 2 CUDA device"):
+    with pytest.raises(ValueError, match="TrainConfig.device = 'cuda:2': this machine has 2 CUDA device"):
         train(dataclasses.replace(CFG, device="cuda:2"), sim_file, tmp_path / "m", progress=False)
     assert not (tmp_path / "m").exists()
+
+
+def test_a_bad_device_names_the_field_and_the_config_file(tmp_path, capsys, monkeypatch):
+    """device = "cuda:x" in a config file was refused only at train time, as "device 'cuda:x' is not a torch
+    device", naming neither the field nor the file; a CUDA device on a machine without one, the same."""
+    from learned.train_egodepth import EgoDepthConfig
+    from scripts.cli import main
+
+    path = tmp_path / "cfg.toml"
+    for cls in (TrainConfig, EgoDepthConfig):
+        path.write_text('device = "cuda:x"\n')
+        with pytest.raises(ValueError, match=rf"cfg.toml: {cls.__name__}.device = 'cuda:x': not a torch device"):
+            cls.from_toml(path)
+    with pytest.raises(ValueError, match="TrainConfig.device = 'cuda:x': not a torch device"):
+        TrainConfig(device="cuda:x")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    path.write_text('device = "cuda"\n')
+    for model, cls in (("flow", "TrainConfig"), ("egodepth", "EgoDepthConfig")):
+        assert main(["train", "--model", model, "--data", str(path), "--out", str(tmp_path / "run"), "--config",
+                     str(path), "--no-progress"]) == 2
+        assert f"cfg.toml: {cls}.device = 'cuda': this torch " in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
 
 
 @pytest.mark.parametrize("workers", [0, 1])
@@ -476,7 +498,7 @@ def test_stale_temporaries_are_removed_and_cuda_needs_a_device(straight, sim_fil
     train(dataclasses.replace(CFG, steps=7), sim_file, copy, resume=True, progress=False)
     assert not any(p.exists() for p in stale) and keep.exists()
     if not torch.cuda.is_available():
-        with pytest.raises(ValueError, match="device 'cuda'.*no CUDA device here"):
+        with pytest.raises(ValueError, match="TrainConfig.device = 'cuda'.*no CUDA device here"):
             train(dataclasses.replace(CFG, device="cuda"), sim_file, tmp_path / "c", progress=False)
     with pytest.raises(ValueError, match="not a torch device"):
         train(dataclasses.replace(CFG, device="gpu7"), sim_file, tmp_path / "g", progress=False)
