@@ -33,14 +33,17 @@ def _hat(phi: np.ndarray) -> np.ndarray:
 
 def _coefficients(phi: np.ndarray):
     """``sin a / a``, ``(1 - cos a) / a^2``, ``(a - sin a) / a^3`` of ``a = |phi|`` (..., each), by their
-    series below 1e-4 rad, where the closed forms lose their digits."""
+    series below 1e-4 rad, where the closed forms lose their digits. ``(1 - cos a) / a^2`` is taken as
+    ``(sin(a / 2) / (a / 2))^2 / 2``: ``1 - cos a`` itself keeps only ``eps / (a^2 / 2)`` of its digits, which
+    just above the series (a = 1e-4) put errors of 5e-13 into the translation of a pose (against 1e-16 below)."""
     a2 = np.sum(phi * phi, axis=-1)
     a = np.sqrt(a2)
     small = a < 1e-4
     safe = np.where(small, 1.0, a)
     with np.errstate(invalid="ignore", divide="ignore"):
         c0 = np.where(small, 1.0 - a2 / 6.0, np.sin(safe) / safe)
-        c1 = np.where(small, 0.5 - a2 / 24.0, (1.0 - np.cos(safe)) / safe**2)
+        half = np.sin(0.5 * safe) / (0.5 * safe)
+        c1 = np.where(small, 0.5 - a2 / 24.0, 0.5 * half * half)
         c2 = np.where(small, 1.0 / 6.0 - a2 / 120.0, (safe - np.sin(safe)) / safe**3)
     return c0, c1, c2
 

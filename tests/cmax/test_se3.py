@@ -150,3 +150,21 @@ def test_rotation_log_of_float32_rotations_near_pi_and_across_its_two_regimes():
     angles = np.concatenate([rng.uniform(0.0, np.pi, 300), np.pi / 2 + rng.uniform(-1e-9, 1e-9, 100)])
     R, _ = twist_to_pose(n * angles[:, None], np.zeros(3), 1.0)
     np.testing.assert_allclose(rotation_log(R.reshape(20, 20, 3, 3)).reshape(400, 3), n * angles[:, None], atol=2e-15)
+
+
+@pytest.mark.parametrize("angle", [1.0001e-4, 2e-4, 1e-3, 1e-2])
+def test_the_pose_just_above_the_series_keeps_its_digits(angle):
+    """(1 - cos a) / a^2 was computed as written, whose 1 - cos a keeps eps / (a^2 / 2) of its digits: just
+    above the series' 1e-4 rad the translation was 5e-13 off the matrix exponential (and pose_to_twist's v
+    2e-13), against 1e-16 below it."""
+    rng = np.random.default_rng(11)
+    for _ in range(20):
+        n = rng.normal(size=3)
+        w = n / np.linalg.norm(n) * angle
+        v = rng.normal(size=3)
+        R, t = twist_to_pose(w, v, 1.0)
+        R0, t0 = naive_pose(w, v, 1.0)
+        np.testing.assert_allclose(R, R0, rtol=0, atol=4e-16)
+        np.testing.assert_allclose(t, t0, rtol=0, atol=2e-15)
+        w2, v2 = pose_to_twist(R0, t0, 1.0)
+        np.testing.assert_allclose(v2, v, rtol=0, atol=2e-15)
