@@ -428,7 +428,9 @@ class StereoEgomotionSolver:
         ``warm_*`` extras are the monocular answer's, kept in this result's extras)."""
         start = time.perf_counter()
         ref = float(t0_s) if reference_t0_s is None else float(reference_t0_s)
-        if not float(t0_s) <= ref <= float(t1_s):
+        # (a given reference only: the window's own start always is one; an end before it was refused as a
+        # "reference_t0_s None" the caller never passed, where the monocular solve flags it zero_duration)
+        if reference_t0_s is not None and not float(t0_s) <= ref <= float(t1_s):
             raise ValueError(f"reference_t0_s {reference_t0_s!r} is outside the window [{t0_s!r}, {t1_s!r}]")
         if right_events is not None:  # (before the monocular solve: the matching would take them as given)
             self._check_right_window(right_events, t0_s, t1_s)
@@ -597,7 +599,9 @@ class StereoEgomotionSolver:
         uses it to refine each window from its neighbours' mean velocity."""
         ref = float(t0_s) if reference_t0_s is None else float(reference_t0_s)
         duration = float(t1_s) - float(t0_s)
-        if not (duration > 0 and float(t0_s) <= ref <= float(t1_s)):
+        if not duration > 0:  # (was said as "reference_t0_s None is outside the window")
+            raise ValueError(f"refine_window: the window [{t0_s!r}, {t1_s!r}] must end after it starts")
+        if not float(t0_s) <= ref <= float(t1_s):
             raise ValueError(f"reference_t0_s {reference_t0_s!r} is outside the window [{t0_s!r}, {t1_s!r}]")
         right = self._right_events(t0_s, t1_s)
         self.right.check_sensor_size(right.sensor_size)

@@ -90,3 +90,16 @@ def test_right_events_outside_the_window_are_refused_before_the_solve():
             solver.solve(left, 0.0, 1.0, right_events=later)
         with pytest.raises(TypeError, match="right_events must be a cmax.events.Events"):
             solver.solve(left, 0.0, 1.0, right_events=np.zeros((4, 4)))
+
+
+def test_a_window_ending_before_its_start_is_not_blamed_on_reference_t0_s():
+    """Without a reference_t0_s, an inverted window was refused as "reference_t0_s None is outside the window"
+    (an argument the caller never gave); the monocular solve flags it zero_duration, and so does the stereo
+    solve now. refine_window says the window's bounds are wrong."""
+    ev = from_arrays([1.0, 2.0], [1.0, 2.0], [0.6, 0.7], [1, -1], SHAPE, time_unit="s")
+    solver = StereoEgomotionSolver(CAM, RIGHT, ev)
+    assert solver.solve(ev, 1.0, 0.5).status == "zero_duration"
+    with pytest.raises(ValueError, match=r"reference_t0_s 2.0 is outside the window \[0.5, 1.0\]"):
+        solver.solve(ev, 0.5, 1.0, reference_t0_s=2.0)
+    with pytest.raises(ValueError, match=r"refine_window: the window \[1.0, 1.0\] must end after it starts"):
+        solver.refine_window(ev, 1.0, 1.0, np.zeros(SHAPE), np.zeros(3), np.zeros(3))
