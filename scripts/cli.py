@@ -178,7 +178,8 @@ def _add_solve(p: argparse.ArgumentParser) -> None:
     p.add_argument("--flicker-filter", action="store_true",
                    help="drop events of pixels firing periodically (flickering lights) before solving")
     p.add_argument("--flicker-hz", type=float, default=None, metavar="HZ",
-                   help="the flicker frequency for --flicker-filter (default: detected per window)")
+                   help="the flicker frequency for --flicker-filter (default: detected per window); the light's "
+                        "own: a lamp on 50 Hz mains flickers at 100 Hz (at 50 its events cancel, none are dropped)")
     p.add_argument("--rectify", action="store_true",
                    help="egomotion methods: rectify the events with the calibration folder's maps "
                         "(<scene>_{left,right}_{x,y}_map.txt; computed from the calibration, with a note, where the "
