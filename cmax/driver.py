@@ -21,6 +21,12 @@ atomically as a small part file ``RESULT.h5.parts/<k>.npz``; when all are done t
 the parts are removed. An interrupted run keeps its parts; ``resume=True`` reuses them (and an existing
 complete result) after checking that they were made with the same windows and settings.
 
+One run at a time writes a result: a run holds the lock file ``RESULT.h5.lock`` (:func:`result_lock`) from its
+resume check to the result's final move, and a second run on the same result (a resume, or a fresh run) is
+refused at once with :class:`ResultInUseError`, instead of one run removing the parts folder the other still
+writes to. The lock goes with the process holding it (a killed run's lock file locks nothing); the run's
+worker processes do not take it.
+
 A solver with a ``warm_chain`` ``L`` > 0 (the egomotion solvers' warm start, ``EgomotionConfig.warm_chain``)
 starts each window from the one before: the windows are solved in chains ``k // L``, each chain's in order in
 one process, and every window but a chain's first is passed window ``k - 1``'s record (read from its part
@@ -53,9 +59,10 @@ import signal
 import sys
 import time
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
@@ -64,18 +71,22 @@ import numpy as np
 from tqdm import tqdm
 
 from . import interrupts
-from .atomic import atomic_path, free_bytes, refuse_read_only, sweep_once, write_text_atomic
+from .atomic import atomic_path, free_bytes, read_only, refuse_read_only, sweep_once, write_text_atomic
 from .events import Events, EventsError, EventValuesError
+from .locks import exclusive_lock
 from .result_file import ResultFileError, ResultWriter, WindowRecord, read_result, to_jsonable
 
 __all__ = [
     "DriverError",
     "EventSource",
     "InMemorySource",
+    "ResultInUseError",
     "RunReport",
     "Window",
     "as_windows",
+    "lock_path_for",
     "parts_dir_for",
+    "result_lock",
     "result_to_record",
     "run_records",
     "run_windows",
@@ -94,6 +105,10 @@ _STATUS_MAX_CHARS = 300
 
 class DriverError(ValueError):
     """Input or files that make the whole run impossible (the message names the problem)."""
+
+
+class ResultInUseError(DriverError):
+    """Another run is writing the result file (:func:`result_lock`); the message names the file and the lock."""
 
 
 @dataclass(frozen=True)
@@ -307,6 +322,36 @@ def parts_dir_for(out: str | os.PathLike) -> Path:
     """The folder of part files of a result ``out``: ``<out>.parts``."""
     out = Path(out)
     return out.with_name(out.name + ".parts")
+
+
+def lock_path_for(out: str | os.PathLike) -> Path:
+    """The lock file of a result ``out`` while a run writes it: ``<out>.lock`` (:func:`result_lock`)."""
+    out = Path(out)
+    return out.with_name(out.name + ".lock")
+
+
+@contextmanager
+def result_lock(out: str | os.PathLike, command: str = "cmax solve") -> Iterator[Path | None]:
+    """Hold the lock of the result file ``out`` (``<out>.lock``, ``fcntl.flock``: :func:`cmax.locks.exclusive_lock`)
+    while the block runs: a second run on ``out`` (from any process, this one's included) is refused with
+    :class:`ResultInUseError` naming ``out`` and who holds it. :func:`run_windows` and :func:`run_records` hold
+    it themselves (``lock=True``); a caller that writes the result again after them (``cmax solve
+    --smooth-velocity``) holds it around both. The lock file is removed as the lock is given up; a killed run's
+    stays, locking nothing. Where no lock file can be made beside ``out`` (a read-only mount, a virtual file
+    system, a folder not writable) the block runs unlocked: the run's own checks then say why nothing can be
+    written there. Yields the lock file's path, or None where unlocked."""
+    out = Path(out)
+    lock = lock_path_for(out)
+
+    def refused(holder: str, path: Path) -> ResultInUseError:
+        return ResultInUseError(f"{out}: another run is writing this result file ({holder} holds {path}); wait for "
+                                f"it to finish or stop it, or choose another output (`{command} --out`)")
+
+    if read_only(lock):  # (nor a folder made for it: the run's own check names the mount)
+        yield None
+        return
+    with exclusive_lock(lock.parent, lock.name, refused, unlocked_where_unwritable=True) as path:
+        yield path
 
 
 def _part_path(parts: Path, k: int) -> Path:
@@ -603,7 +648,7 @@ def _finish(out: Path, parts: Path, windows: list[Window], sensor_size, attrs: d
 def run_windows(solver: Callable, source: EventSource, windows, out: str | os.PathLike, *, jobs: int = 1,
                 resume: bool = False, overwrite: bool = False, progress: bool = True, min_events: int = 1,
                 sensor_size: tuple[int, int] | None = None, attrs: dict | None = None,
-                keep_parts: bool = False, min_window_events: int = 0) -> RunReport:
+                keep_parts: bool = False, min_window_events: int = 0, lock: bool = True) -> RunReport:
     """Solve every window and write the result file ``out`` (see the module docstring).
 
     Args:
@@ -625,6 +670,7 @@ def run_windows(solver: Callable, source: EventSource, windows, out: str | os.Pa
         min_window_events: solve windows holding fewer events on this many events centred on them
             (see :func:`solve_window`); 0 = off. Recorded in the result's attributes (``min_window_events``)
             where it is not 0; ``attrs`` that name either with another value are refused.
+        lock: hold :func:`result_lock` of ``out`` during the run; False only where the caller holds it already.
 
     Returns:
         a :class:`RunReport`.
@@ -632,6 +678,7 @@ def run_windows(solver: Callable, source: EventSource, windows, out: str | os.Pa
     Raises:
         DriverError: bad arguments, windows outside the source, existing output without
             resume/overwrite, parts or result made with other settings, unreadable/invalid events.
+        ResultInUseError: another run is writing ``out`` (:func:`result_lock`).
     """
     start = time.perf_counter()
     out = Path(out)
@@ -656,69 +703,73 @@ def run_windows(solver: Callable, source: EventSource, windows, out: str | os.Pa
             raise DriverError(f"window {i}: event range [{w.e0}, {w.e1}) is not inside the input's "
                               f"{n_events} events")
     attrs = _normalised(_with_run_settings(dict(attrs or {}), min_events, int(min_window_events)))
-    opened = _open_parts(out, windows, sensor_size, attrs, resume, overwrite, keep_parts, "cmax solve")
-    if opened is None:
-        return RunReport(out, len(windows), 0, len(windows), time.perf_counter() - start)
-    parts, done_ks = opened
-    todo = [k for k in range(len(windows)) if k not in done_ks]
-    runner = _Runner(solver, source, windows, sensor_size, min_events, parts, min_window_events)
-    close = getattr(source, "close", None)
-    if jobs > 1 and len(todo) > 1 and callable(close):
-        close()  # forked workers must open their own file handles (the source reopens lazily)
+    with result_lock(out, "cmax solve") if lock else nullcontext():  # from the resume check to the final move
+        opened = _open_parts(out, windows, sensor_size, attrs, resume, overwrite, keep_parts, "cmax solve")
+        if opened is None:
+            return RunReport(out, len(windows), 0, len(windows), time.perf_counter() - start)
+        parts, done_ks = opened
+        todo = [k for k in range(len(windows)) if k not in done_ks]
+        runner = _Runner(solver, source, windows, sensor_size, min_events, parts, min_window_events)
+        close = getattr(source, "close", None)
+        if jobs > 1 and len(todo) > 1 and callable(close):
+            close()  # forked workers must open their own file handles (the source reopens lazily)
 
-    def bar():
-        return tqdm(total=len(windows), initial=len(done_ks), disable=not progress, desc="cmax solve",
-                    unit="window", file=sys.stderr, dynamic_ncols=True)
+        def bar():
+            return tqdm(total=len(windows), initial=len(done_ks), disable=not progress, desc="cmax solve",
+                        unit="window", file=sys.stderr, dynamic_ncols=True)
 
-    if jobs == 1 or len(todo) <= 1:
-        with bar() as progress_bar:
-            for k in todo:
-                runner(k)
-                progress_bar.update(1)
-                interrupts.check()  # a Ctrl-C the window's own code lost stops the run here
-    else:
-        # workers are started (forked) before the progress bar starts its monitor thread
-        executor = ProcessPoolExecutor(min(jobs, len(todo)), mp_context=_mp_context(),
-                                       initializer=_init_worker, initargs=(runner, os.getpid()))
-        try:
-            chain = int(getattr(solver, "warm_chain", 0))
-            if chain > 0:  # a warm-start chain's windows in order, in one process (each starts from the one before)
-                chains: dict[int, list[int]] = {}
-                for k in todo:
-                    chains.setdefault(k // chain, []).append(k)
-                futures = [executor.submit(_work_chain, ks) for ks in chains.values()]
-            else:
-                futures = [executor.submit(_work, k) for k in todo]
+        if jobs == 1 or len(todo) <= 1:
             with bar() as progress_bar:
-                for future in as_completed(futures):
-                    done = future.result()
-                    progress_bar.update(len(done) if chain > 0 else 1)
-                    interrupts.check()
-        except BrokenProcessPool as exc:
-            if interrupts.requested():  # the workers died of the Ctrl-C
-                raise KeyboardInterrupt from exc
-            raise DriverError(f"a worker process died ({exc}; out of memory?); the finished windows are "
-                              f"kept in {parts}, run again with resume to continue") from exc
-        finally:
-            executor.shutdown(wait=True, cancel_futures=True)
+                for k in todo:
+                    runner(k)
+                    progress_bar.update(1)
+                    interrupts.check()  # a Ctrl-C the window's own code lost stops the run here
+        else:
+            # workers are started (forked) before the progress bar starts its monitor thread
+            executor = ProcessPoolExecutor(min(jobs, len(todo)), mp_context=_mp_context(),
+                                           initializer=_init_worker, initargs=(runner, os.getpid()))
+            try:
+                chain = int(getattr(solver, "warm_chain", 0))
+                if chain > 0:  # a warm-start chain's windows in order, in one process (each starts from the one before)
+                    chains: dict[int, list[int]] = {}
+                    for k in todo:
+                        chains.setdefault(k // chain, []).append(k)
+                    futures = [executor.submit(_work_chain, ks) for ks in chains.values()]
+                else:
+                    futures = [executor.submit(_work, k) for k in todo]
+                with bar() as progress_bar:
+                    for future in as_completed(futures):
+                        done = future.result()
+                        progress_bar.update(len(done) if chain > 0 else 1)
+                        interrupts.check()
+            except BrokenProcessPool as exc:
+                if interrupts.requested():  # the workers died of the Ctrl-C
+                    raise KeyboardInterrupt from exc
+                raise DriverError(f"a worker process died ({exc}; out of memory?); the finished windows are "
+                                  f"kept in {parts}, run again with resume to continue") from exc
+            finally:
+                executor.shutdown(wait=True, cancel_futures=True)
 
-    _finish(out, parts, windows, sensor_size, attrs, keep_parts)
-    return RunReport(out, len(windows), len(todo), len(done_ks), time.perf_counter() - start)
+        _finish(out, parts, windows, sensor_size, attrs, keep_parts)
+        return RunReport(out, len(windows), len(todo), len(done_ks), time.perf_counter() - start)
 
 
 def run_records(record_of: Callable[[int, Window], WindowRecord], windows, out: str | os.PathLike,
                 sensor_size: tuple[int, int], *, attrs: dict | None = None, resume: bool = False,
                 overwrite: bool = False, progress: bool = True, desc: str = "windows",
-                command: str = "cmax", keep_parts: bool = False, extra_specs: dict | None = None) -> RunReport:
+                command: str = "cmax", keep_parts: bool = False, extra_specs: dict | None = None,
+                lock: bool = True) -> RunReport:
     """Write the result file ``out`` from ``record_of(k, window)`` for every window not done yet, in this
     process and in order: the part files, resume rules and atomic assembly of :func:`run_windows`, for work
     that is not a per-window solver of the window's own events (a network reading its own input, e.g.
     :func:`learned.predict.predict`). ``command`` names the command in the resume / overwrite hints.
     ``extra_specs`` (``{name: (shape, dtype)}``) declares the records' extra arrays, so that the file has
-    them, with those dtypes, even without windows; otherwise they are taken from the parts.
+    them, with those dtypes, even without windows; otherwise they are taken from the parts. ``lock``: as
+    :func:`run_windows`'.
 
     Raises:
-        DriverError: as :func:`run_windows` for existing output, parts or results of other settings. An
+        DriverError: as :func:`run_windows` for existing output, parts or results of other settings, or
+            another run writing ``out`` (:class:`ResultInUseError`). An
             exception of ``record_of`` propagates, the windows finished before it kept for a resume.
     """
     start = time.perf_counter()
@@ -728,24 +779,25 @@ def run_records(record_of: Callable[[int, Window], WindowRecord], windows, out: 
     sensor_size = (int(sensor_size[0]), int(sensor_size[1]))
     windows = as_windows(windows)
     attrs = _normalised(dict(attrs or {}))
-    opened = _open_parts(out, windows, sensor_size, attrs, resume, overwrite, keep_parts, command)
-    if opened is None:
-        return RunReport(out, len(windows), 0, len(windows), time.perf_counter() - start)
-    parts, done_ks = opened
-    todo = [k for k in range(len(windows)) if k not in done_ks]
-    with tqdm(total=len(windows), initial=len(done_ks), disable=not progress, desc=desc, unit="window",
-              file=sys.stderr, dynamic_ncols=True) as bar:
-        for k in todo:
-            record = record_of(k, windows[k])
-            if (record.t0_s, record.t1_s, record.event_i0, record.event_i1) != (
-                    windows[k].t0_s, windows[k].t1_s, windows[k].e0, windows[k].e1):
-                raise DriverError(f"window {k}: the record is for [{record.t0_s}, {record.t1_s}) events "
-                                  f"[{record.event_i0}, {record.event_i1}), not for {windows[k]}")
-            _write_part(parts, k, record)
-            bar.update(1)
-            interrupts.check()
-    _finish(out, parts, windows, sensor_size, attrs, keep_parts, extra_specs)
-    return RunReport(out, len(windows), len(todo), len(done_ks), time.perf_counter() - start)
+    with result_lock(out, command) if lock else nullcontext():  # from the resume check to the final move
+        opened = _open_parts(out, windows, sensor_size, attrs, resume, overwrite, keep_parts, command)
+        if opened is None:
+            return RunReport(out, len(windows), 0, len(windows), time.perf_counter() - start)
+        parts, done_ks = opened
+        todo = [k for k in range(len(windows)) if k not in done_ks]
+        with tqdm(total=len(windows), initial=len(done_ks), disable=not progress, desc=desc, unit="window",
+                  file=sys.stderr, dynamic_ncols=True) as bar:
+            for k in todo:
+                record = record_of(k, windows[k])
+                if (record.t0_s, record.t1_s, record.event_i0, record.event_i1) != (
+                        windows[k].t0_s, windows[k].t1_s, windows[k].e0, windows[k].e1):
+                    raise DriverError(f"window {k}: the record is for [{record.t0_s}, {record.t1_s}) events "
+                                      f"[{record.event_i0}, {record.event_i1}), not for {windows[k]}")
+                _write_part(parts, k, record)
+                bar.update(1)
+                interrupts.check()
+        _finish(out, parts, windows, sensor_size, attrs, keep_parts, extra_specs)
+        return RunReport(out, len(windows), len(todo), len(done_ks), time.perf_counter() - start)
 
 
 def _assemble(out: Path, parts: Path, windows: list[Window], sensor_size, attrs: dict,

@@ -80,7 +80,6 @@ import os
 import pickle
 import random
 import signal
-import socket
 import threading
 import time
 import zipfile
@@ -97,11 +96,7 @@ from tqdm import tqdm
 
 from cmax import interrupts
 from cmax.atomic import atomic_path, free_bytes, write_text_atomic
-
-try:
-    import fcntl
-except ImportError:  # (no flock: Windows; a run folder is not locked there)
-    fcntl = None
+from cmax.locks import exclusive_lock
 
 try:
     import tomllib
@@ -851,17 +846,6 @@ def remove_stale_temporaries(run_dir: Path) -> None:
             stale.unlink(missing_ok=True)
 
 
-def _lock_holder(fd: int) -> str:
-    """Who holds a run folder's lock, as its lock file says (``pid host``, written by :func:`run_lock`)."""
-    try:
-        words = os.pread(fd, 200, 0).decode("ascii", "replace").split()
-    except OSError:
-        words = []
-    if len(words) >= 2 and words[0].isdigit():
-        return f"process {words[0]} on {words[1]}"
-    return "another process"
-
-
 @contextmanager
 def run_lock(run_dir: str | os.PathLike) -> Iterator[Path | None]:
     """Hold the run folder's lock (``RUN_DIR/.train.lock``, ``fcntl.flock``, created with the folder) while the
@@ -871,53 +855,15 @@ def run_lock(run_dir: str | os.PathLike) -> Iterator[Path | None]:
     The lock is the open file's (the system drops it with the process, a SIGKILL included: a killed run's
     lock file is no lock). The file is removed as the lock is given up, and the folder too where it was made
     here and holds nothing else (a run refused before its first write). Yields the lock file's path (None
-    where ``fcntl`` is missing: no lock)."""
+    where ``fcntl`` is missing: no lock). (:func:`cmax.locks.exclusive_lock`.)"""
     run_dir = Path(run_dir)
-    if fcntl is None:
-        yield None
-        return
-    path = run_dir / LOCK_NAME
-    created = False
-    while True:
-        if not run_dir.is_dir():
-            run_dir.mkdir(parents=True, exist_ok=True)
-            created = True
-        try:
-            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
-        except FileNotFoundError:  # (the folder removed meanwhile by a run that just gave it up)
-            continue
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            holder = _lock_holder(fd)
-            os.close(fd)
-            raise RunInUseError(f"{run_dir}: another training run is using this run folder ({holder} holds "
-                                f"{path}); wait for it to finish or stop it, or choose another run folder") from None
-        except BaseException:
-            os.close(fd)
-            raise
-        try:  # the file locked is the one at the path still (not one a finishing run removed as it unlocked)
-            here = os.stat(path)
-            mine = os.fstat(fd)
-            if (here.st_dev, here.st_ino) == (mine.st_dev, mine.st_ino):
-                break
-        except FileNotFoundError:
-            pass
-        os.close(fd)
-    try:
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, f"{os.getpid()} {socket.gethostname()}\n".encode("ascii", "replace"), 0)
+
+    def refused(holder: str, path: Path) -> RunInUseError:
+        return RunInUseError(f"{run_dir}: another training run is using this run folder ({holder} holds "
+                             f"{path}); wait for it to finish or stop it, or choose another run folder")
+
+    with exclusive_lock(run_dir, LOCK_NAME, refused) as path:
         yield path
-    finally:
-        try:
-            path.unlink(missing_ok=True)  # (while still held: a run that opens it now retries on a new file)
-        finally:
-            os.close(fd)  # the lock goes with the file's last descriptor here
-        if created:
-            try:
-                run_dir.rmdir()  # only where empty
-            except OSError:
-                pass
 
 
 def train(config: TrainConfig, data_files: str | os.PathLike | Sequence[str | os.PathLike],

@@ -82,6 +82,7 @@ from cmax.driver import (
     InMemorySource,
     as_windows,
     parts_dir_for,
+    result_lock,
     run_windows,
     windows_at,
     windows_by_count,
@@ -1068,23 +1069,25 @@ def _run_solve(args) -> int:
         attrs["smooth_velocity_requested_s"] = float(args.smooth_velocity)
         if args.smooth_refine:
             attrs["smooth_refine_requested"] = True
-    report = run_windows(solver, source, windows, args.out, jobs=args.jobs, resume=args.resume,
-                         overwrite=args.overwrite, progress=not args.no_progress,
-                         min_events=min_events, attrs=attrs,
-                         min_window_events=int(args.min_window_events))
-    if args.smooth_velocity is not None:
-        from cmax.velocity_smoothing import smooth_result_velocities
+    with result_lock(args.out):  # one run writes the result: its solve and its smoothing (a second write)
+        report = run_windows(solver, source, windows, args.out, jobs=args.jobs, resume=args.resume,
+                             overwrite=args.overwrite, progress=not args.no_progress,
+                             min_events=min_events, attrs=attrs,
+                             min_window_events=int(args.min_window_events), lock=False)
+        if args.smooth_velocity is not None:
+            from cmax.velocity_smoothing import smooth_result_velocities
 
-        if "linear_velocity" in read_result(report.path, load_flow=False, extras=("linear_velocity",)).extras:
-            refine = (_NeighbourRefiner(solver, source, windows, report.path, int(args.min_window_events))
-                      if args.smooth_refine else None)
-            try:
-                smooth_result_velocities(report.path, args.smooth_velocity, refine=refine,
-                                         progress=not args.no_progress, jobs=args.jobs)
-            except ValueError as exc:
-                raise CliError(str(exc)) from exc
-        else:
-            print("cmax: note: no window has a linear velocity (none was solved): nothing to smooth", file=sys.stderr)
+            if "linear_velocity" in read_result(report.path, load_flow=False, extras=("linear_velocity",)).extras:
+                refine = (_NeighbourRefiner(solver, source, windows, report.path, int(args.min_window_events))
+                          if args.smooth_refine else None)
+                try:
+                    smooth_result_velocities(report.path, args.smooth_velocity, refine=refine,
+                                             progress=not args.no_progress, jobs=args.jobs)
+                except ValueError as exc:
+                    raise CliError(str(exc)) from exc
+            else:
+                print("cmax: note: no window has a linear velocity (none was solved): nothing to smooth",
+                      file=sys.stderr)
     result = read_result(report.path, load_flow=args.figure is not None)
     s = summarize(result)
     flagged = ", ".join(f"{k}: {v}" for k, v in sorted(s["status_counts"].items()))

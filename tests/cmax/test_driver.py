@@ -18,8 +18,10 @@ import pytest
 from cmax.driver import (
     DriverError,
     InMemorySource,
+    ResultInUseError,
     Window,
     parts_dir_for,
+    result_lock,
     run_windows,
     solve_window,
     windows_at,
@@ -450,6 +452,68 @@ def test_workers_die_with_a_parent_killed_outright(tmp_path):
     for pid in left:
         os.kill(pid, signal.SIGKILL)
     assert left == []  # before, both waited on the dead parent's queue for ever
+
+
+_HOLDING_RUN = """
+import os, sys, time
+from functools import partial
+from cmax.driver import InMemorySource, run_windows, windows_by_time
+from tests.cmax.test_driver import _events, fake_solver
+
+def held(events, t0, t1, size, pids):
+    with open(pids, "a") as fh:
+        fh.write(f"{os.getpid()}\\n")
+    time.sleep(60)
+
+ev = _events()
+run_windows(partial(held, pids=sys.argv[1]), InMemorySource(ev), windows_by_time(ev, 0.02), sys.argv[2], jobs=2,
+            progress=False)
+"""
+
+
+def test_a_second_run_on_the_same_result_is_refused_and_a_killed_runs_lock_holds_nothing(tmp_path):
+    """Two runs on one --out were not kept apart: a resume started beside a run solved the same windows, and
+    whichever finished first removed the parts folder the other still wrote to."""
+    import signal
+    import socket
+    import subprocess
+    import time
+
+    ev = _events()
+    windows = windows_by_time(ev, 0.02)
+    run_windows(fake_solver, InMemorySource(ev), windows, tmp_path / "ref.h5", progress=False)
+    out = tmp_path / "r.h5"
+    pids = tmp_path / "pids.txt"
+    root = Path(__file__).resolve().parents[2]
+    holder = subprocess.Popen([sys.executable, "-c", _HOLDING_RUN, str(pids), str(out)], cwd=root,
+                              env={**os.environ, "PYTHONPATH": str(root)})
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline and (not pids.exists() or len(pids.read_text().split()) < 2):
+            time.sleep(0.2)
+        assert len(pids.read_text().split()) == 2  # both workers solve (they did not trip on their parent's lock)
+        lock = out.with_name("r.h5.lock")
+        assert lock.read_text().split() == [str(holder.pid), socket.gethostname()]
+        for resume in (True, False):  # a resume of the run, or a fresh run: refused at once, before any check
+            with pytest.raises(ResultInUseError, match=(
+                    rf"^{re.escape(str(out))}: another run is writing this result file \(process {holder.pid} on "
+                    rf"{re.escape(socket.gethostname())} holds {re.escape(str(lock))}\); wait for it to finish")):
+                run_windows(fake_solver, InMemorySource(ev), windows, out, resume=resume, progress=False)
+        assert parts_dir_for(out).is_dir() and not out.exists()  # the holder's parts untouched
+        with pytest.raises(ResultInUseError), result_lock(out):  # the lock on its own, too
+            pass
+    finally:
+        holder.send_signal(signal.SIGKILL)  # nothing of it runs: its lock file stays
+        holder.wait()
+    assert lock.exists()
+    # the killed run's lock is no lock, though its workers may outlive it for a moment; a resume (in parallel:
+    # its workers do not trip on its own lock) completes the run
+    report = run_windows(fake_solver, InMemorySource(ev), windows, out, resume=True, jobs=2, progress=False)
+    assert report.computed == len(windows)
+    _assert_same_files(out, tmp_path / "ref.h5")
+    assert not lock.exists() and not parts_dir_for(out).exists()
+    with result_lock(out) as path:  # free again, and given up at the end of the run
+        assert path == lock
 
 
 def test_existing_output_and_settings_mismatch(tmp_path):

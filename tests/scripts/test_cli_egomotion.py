@@ -140,6 +140,36 @@ def test_egomotion_and_stereo_write_velocities_and_depth(sim, tmp_path, capsys):
     assert not np.allclose(res.extras["inverse_depth"][both], res_old.extras["inverse_depth"][both])
 
 
+def test_the_velocities_are_smoothed_while_the_result_is_locked(sim, tmp_path, capsys, monkeypatch):
+    """cmax solve --smooth-velocity rewrote the result after the run had given up its lock: another run on the
+    same --out could start in that gap and write the file the smoothing replaced."""
+    import cmax.velocity_smoothing
+    from cmax.driver import ResultInUseError, result_lock
+
+    seen = []
+    real = cmax.velocity_smoothing.smooth_result_velocities
+
+    def smoothing(path, *args, **kwargs):  # what another run starting now would find
+        try:
+            with result_lock(path):
+                seen.append("free")
+        except ResultInUseError:
+            seen.append("locked")
+        return real(path, *args, **kwargs)
+
+    monkeypatch.setattr(cmax.velocity_smoothing, "smooth_result_velocities", smoothing)
+    out = tmp_path / "smooth.h5"
+    rc, _, err = cli(capsys, "solve", sim["data"], "--out", out, "--method", "egomotion", "--calib", sim["camchain"],
+                     "--no-progress", "--frame-step", 6, "--smooth-velocity", 0.5)
+    assert rc == 0, err
+    assert seen == ["locked"]
+    assert not out.with_name("smooth.h5.lock").exists()
+    with result_lock(out):  # held, a second cmax solve on the file is refused at once
+        rc, _, err = cli(capsys, "solve", sim["data"], "--out", out, "--method", "egomotion", "--calib",
+                         sim["camchain"], "--no-progress", "--frame-step", 6, "--smooth-velocity", 0.5, "--resume")
+    assert rc == 2 and err.startswith(f"cmax: error: {out}: another run is writing this result file (process "), err
+
+
 @pytest.mark.parametrize("extra", [(), ("--stereo-depth-sampling", "reference", "--min-window-events", 4000)])
 def test_stereo_smooth_refine(sim, tmp_path, capsys, extra):
     """``--smooth-velocity S --smooth-refine``: each ok window refined again from its neighbours' mean; the
