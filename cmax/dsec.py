@@ -8,6 +8,12 @@ The layout (dsec.ifi.uzh.ch, "Data Format"): one HDF5 file per sequence and came
 * ``t_offset``: microseconds to add to ``t`` to put the events on the images' clock (0 where absent);
 * ``ms_to_idx``: the first event index at each millisecond (not needed here, so not read).
 
+This toolkit's addition, not DSEC's: an attribute ``sensor_size`` = ``[H, W]`` (two positive integers) of the
+``events`` group, written by ``cmax convert --to dsec`` (:func:`eval.export.export_dsec`) for a sequence of any
+sensor (the simulator's 260 x 346, say). :class:`DsecEvents` takes the sensor size from it where none is given,
+and DSEC's 480 x 640 (:data:`DSEC_SENSOR_SIZE`) for a file without it (DSEC's own); an explicit size that
+differs from the attribute's is used, with a warning.
+
 Beside it (the same page): ``rectify_map.h5``, whose ``rectify_map`` (H, W, 2) float gives each raw pixel's
 rectified position (``rectify_map[y, x] = (x_rect, y_rect)``), read by :func:`read_rectify_map`; and, for the
 optical-flow benchmark, the windows the flow is given (or asked) for: ``forward_timestamps.txt`` (training
@@ -24,6 +30,7 @@ the file in the receiving process, as :class:`cmax.mvsec.MvsecData` does, so ``-
 from __future__ import annotations
 
 import os
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -34,11 +41,14 @@ from ._text import token_lines
 from .events import Events, EventsError, _number, _sensor_size, from_arrays, time_windows
 from .mvsec import LazyHdf5
 
-__all__ = ["DSEC_SENSOR_SIZE", "DsecEvents", "DsecFormatError", "WindowSpans", "is_dsec_events", "is_dsec_file",
-           "read_rectify_map", "read_window_spans"]
+__all__ = ["DSEC_SENSOR_SIZE", "SENSOR_SIZE_ATTR", "DsecEvents", "DsecFormatError", "WindowSpans", "is_dsec_events",
+           "is_dsec_file", "read_rectify_map", "read_window_spans"]
 
 #: (H, W) of DSEC's event cameras (Prophesee Gen3.1, VGA).
 DSEC_SENSOR_SIZE = (480, 640)
+#: The attribute of the ``events`` group holding the sensor's ``[H, W]``: this toolkit's addition to DSEC's
+#: layout (module docstring), written by :func:`eval.export.export_dsec`.
+SENSOR_SIZE_ATTR = "sensor_size"
 _KEYS = ("x", "y", "t", "p")
 _CHUNK = 1 << 23  # events read at once by the passes over a whole file (8M: 64 MB of float64 times)
 
@@ -80,22 +90,40 @@ class DsecEvents(LazyHdf5):
 
     Args:
         path: the file.
-        sensor_size: (H, W); default :data:`DSEC_SENSOR_SIZE` (the file does not store one); checked against
+        sensor_size: (H, W); default the file's ``events`` attribute ``sensor_size`` where it has one (this
+            toolkit's addition: module docstring), else :data:`DSEC_SENSOR_SIZE` (DSEC's files store none); an
+            explicit one that differs from the attribute's is used, with a warning naming both. Checked against
             the coordinates of every window read.
 
     Raises:
         DsecFormatError: missing or unreadable file, a missing key, arrays of different lengths or of no
-            numeric type, times that are not integers (the format's microseconds), a compression filter
-            h5py lacks here; raised when the file is opened.
+            numeric type, times that are not integers (the format's microseconds), a ``sensor_size`` attribute
+            that is not two positive integers, a compression filter h5py lacks here; raised when the file is
+            opened (:attr:`sensor_size` opens it where no size was given).
     """
 
-    def __init__(self, path: str | os.PathLike, sensor_size: tuple[int, int] | None = None) -> None:
+    def __init__(self, path: str | os.PathLike, sensor_size: tuple[int, int] | None = None,
+                 _warned: bool = False) -> None:
         self.path = Path(path)
         self._requested_size = _sensor_size(sensor_size)
-        self.sensor_size = self._requested_size or DSEC_SENSOR_SIZE
+        self._stored_size: tuple[int, int] | None = None
+        self._warned = _warned  # (a size differing from the file's: warned once, not again by each worker)
         self._file: h5py.File | None = None
         self._n = 0
         self._offset_us = 0
+
+    @property
+    def sensor_size(self) -> tuple[int, int]:
+        """(H, W): the one given, else the file's ``sensor_size`` attribute, else :data:`DSEC_SENSOR_SIZE`."""
+        if self._requested_size is not None:
+            return self._requested_size
+        return self.stored_sensor_size or DSEC_SENSOR_SIZE
+
+    @property
+    def stored_sensor_size(self) -> tuple[int, int] | None:
+        """The file's ``events`` attribute ``sensor_size`` as (H, W), or None where it has none (DSEC's own files)."""
+        self.open()
+        return self._stored_size
 
     error = DsecFormatError
 
@@ -109,10 +137,10 @@ class DsecEvents(LazyHdf5):
     # -- pickling ------------------------------------------------------------------------------------------
 
     def __getstate__(self) -> dict:
-        return {"path": str(self.path), "sensor_size": self._requested_size}
+        return {"path": str(self.path), "sensor_size": self._requested_size, "warned": self._warned}
 
     def __setstate__(self, state: dict) -> None:
-        self.__init__(state["path"], state["sensor_size"])
+        self.__init__(state["path"], state["sensor_size"], state.get("warned", False))
 
     def __repr__(self) -> str:
         return f"DsecEvents({str(self.path)!r})"
@@ -144,8 +172,27 @@ class DsecEvents(LazyHdf5):
                                       f"{getattr(value, 'dtype', type(offset).__name__)} of shape "
                                       f"{getattr(value, 'shape', '?')}")
             self._offset_us = int(value.ravel()[0])
+        self._stored_size = self._read_stored_size(f["events"])
         if self._n:  # (the first read: where a compression filter is missing, it fails here, once)
             self._read_raw("t", 0, 1, f)
+
+    def _read_stored_size(self, group: h5py.Group) -> tuple[int, int] | None:
+        """The ``events`` group's ``sensor_size`` attribute (module docstring), checked; warns (once) where an
+        explicit size differs from it."""
+        if SENSOR_SIZE_ATTR not in group.attrs:
+            return None
+        value = np.asarray(group.attrs[SENSOR_SIZE_ATTR])
+        if value.shape != (2,) or value.dtype.kind not in "iu" or not (value > 0).all():
+            raise DsecFormatError(f"{self.path}: events attribute {SENSOR_SIZE_ATTR}: must be two positive integers "
+                                  f"[H, W], got {value.tolist()!r} ({value.dtype})")
+        stored = (int(value[0]), int(value[1]))
+        if self._requested_size is not None and self._requested_size != stored and not self._warned:
+            self._warned = True
+            h, w = self._requested_size
+            # stacklevel 4: the caller of open() (via LazyHdf5.open and _check)
+            warnings.warn(f"{self.path}: sensor size {h} x {w} (H x W) given, but the file's events attribute "
+                          f"{SENSOR_SIZE_ATTR} says {stored[0]} x {stored[1]}; using {h} x {w}", stacklevel=4)
+        return stored
 
     def _read_raw(self, key: str, i0: int, i1: int, f: h5py.File | None = None) -> np.ndarray:
         f = f if f is not None else self.open()._file
@@ -194,7 +241,7 @@ class DsecEvents(LazyHdf5):
         except EventsError as exc:
             hint = (f" (the sensor is taken to be DSEC's, {self.sensor_size[0]} x {self.sensor_size[1]}: give the "
                     "file's size, cmax solve --sensor-size H W)" if self._requested_size is None
-                    and "sensor" in str(exc) else "")
+                    and self._stored_size is None and "sensor" in str(exc) else "")
             raise DsecFormatError(f"{self.path}: events rows [{i0}, {i1}): {exc}{hint}") from exc
 
     def _times(self):

@@ -8,7 +8,11 @@
   :func:`cmax.gyro.read_imu_txt` and :func:`eval.poses.read_tum_poses` read back.
 * ``dsec``: a DSEC ``events.h5`` (Gehrig et al. 2021: ``events/x, y`` uint16, ``t`` uint32 microseconds after
   ``t_offset``, ``p`` uint8, and ``ms_to_idx``), gzip-compressed (DSEC's own files use Blosc, which h5py
-  needs ``hdf5plugin`` for; gzip it reads as it is), which :class:`cmax.dsec.DsecEvents` reads back.
+  needs ``hdf5plugin`` for; gzip it reads as it is), which :class:`cmax.dsec.DsecEvents` reads back. DSEC's
+  format holds no sensor size (its cameras are all 480 x 640); the file also gets this toolkit's attribute
+  ``sensor_size`` = ``[H, W]`` (int64) of the ``events`` group (:data:`cmax.dsec.SENSOR_SIZE_ATTR`), the
+  sequence's sensor, which ``DsecEvents`` (so ``cmax solve`` and ``cmax info``) use where no size is given:
+  the simulator's 260 x 346 is not taken for 480 x 640. Readers of DSEC's format ignore it.
   With the calibration, its ``rectify_map.h5`` beside it (``rectify_map`` (H, W, 2) float32: each raw pixel's
   rectified x, y; the calibration folder's map files, or computed from the calibration), which ``cmax solve
   --rectify-map`` reads; with the GT (left camera), DSEC's optical-flow GT in a ``flow`` folder beside it:
@@ -29,6 +33,7 @@ import h5py
 import numpy as np
 
 from cmax.atomic import atomic_path, write_text_atomic
+from cmax.dsec import SENSOR_SIZE_ATTR
 from cmax.mvsec import MvsecData
 
 __all__ = ["EXPORT_FORMATS", "ExportError", "export_dsec", "export_dsec_flow_gt", "export_ecd", "export_rectify_map"]
@@ -160,6 +165,7 @@ def export_dsec(data_path, out_path, camera: str = "left") -> Path:
                 i0 = i1
             f["t_offset"] = np.int64(t_first)
             f["ms_to_idx"] = index.astype(np.uint64)
+            f["events"].attrs[SENSOR_SIZE_ATTR] = np.asarray(data.sensor_size, np.int64)  # (ours: DSEC has none)
     return out
 
 

@@ -58,7 +58,8 @@ SAMPLE_CHECK_EVENTS = 65
 
 def open_event_file(path: str | os.PathLike, camera: str = "left"):
     """The lazy reader of a training file: a DSEC ``events.h5`` (:class:`cmax.dsec.DsecEvents`: one camera's file,
-    DSEC's 480 x 640 sensor; ``camera`` is not used) or an MVSEC-format file (:class:`cmax.mvsec.MvsecData` of
+    DSEC's 480 x 640 sensor, or the file's own where it holds one, as ``cmax convert --to dsec`` writes; ``camera``
+    is not used) or an MVSEC-format file (:class:`cmax.mvsec.MvsecData` of
     ``camera``)."""
     from cmax.dsec import DsecEvents, is_dsec_file
 

@@ -951,7 +951,7 @@ def _open_dsec(args, path: Path):
     size = None if args.sensor_size is None else tuple(args.sensor_size)
     source = DsecEvents(path, size).open()
     note = None
-    if size is None:
+    if size is None and source.stored_sensor_size is None:  # (a file of cmax convert holds its own: cmax.dsec)
         note = (f"sensor size {DSEC_SENSOR_SIZE[0]}x{DSEC_SENSOR_SIZE[1]} (H x W), DSEC's (the file holds none); "
                 "give --sensor-size for another")
     windows, attrs = _event_file_windows(args, source.windows_by_count, source.windows_by_time, source.windows_at)

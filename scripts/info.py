@@ -89,12 +89,13 @@ def _event_file(path: Path, time_unit: str | None = None) -> dict:
 def _dsec_events(path: Path) -> dict:
     """A DSEC ``events.h5`` (:class:`cmax.dsec.DsecEvents`): events, time span on the images' clock, ``t_offset``;
     its errors (a compression filter h5py lacks here, say) name the file."""
-    from cmax.dsec import DSEC_SENSOR_SIZE, DsecEvents
+    from cmax.dsec import DsecEvents
 
     with DsecEvents(path) as ev:
         n = ev.num_events
-        out = {"kind": "dsec_events", "events": n, "sensor_size": list(DSEC_SENSOR_SIZE),
-               "t_offset_us": ev.t_offset_us}
+        # the sensor size cmax solve takes: the file's own (cmax convert's attribute), else DSEC's
+        out = {"kind": "dsec_events", "events": n, "sensor_size": list(ev.sensor_size),
+               "sensor_size_stored": ev.stored_sensor_size is not None, "t_offset_us": ev.t_offset_us}
         if n:
             out.update(first_s=ev.time_s(0), last_s=ev.time_s(n - 1))
     return out
@@ -501,9 +502,10 @@ def format_info(facts: dict) -> list[str]:
                          f"y {facts['max_y']:g}")
         return lines
     if kind == "dsec_events":
+        whose = "the file's sensor_size attribute" if facts["sensor_size_stored"] else "DSEC's: the file holds none"
         return [f"{path}: DSEC event file", f"  {facts['events']:,} events{_seconds(facts)} (t_offset "
                 f"{facts['t_offset_us']} us), sensor {facts['sensor_size'][0]} x {facts['sensor_size'][1]} (H x W, "
-                "DSEC's: the file holds none)"]
+                f"{whose})"]
     if kind == "dsec_camera_folder":
         lines = [f"{path}: a DSEC camera's folder (events.h5"
                  + (", rectify_map.h5" if facts["rectify_map"] else "") + (", flow/" if facts["flow_gt"] else "")
@@ -513,7 +515,8 @@ def format_info(facts: dict) -> list[str]:
                 lines += ["  " + line for line in format_info(entry)]
         grid = (facts["rectify_map"] or {}).get("sensor_size") or (facts["flow_gt"] or {}).get("shape")
         if grid and list(grid) != list(facts["events"]["sensor_size"]):
-            lines.append(f"  the maps are {grid[0]} x {grid[1]}, not DSEC's {facts['events']['sensor_size'][0]} x "
+            whose = "the events file's" if facts["events"]["sensor_size_stored"] else "DSEC's"
+            lines.append(f"  the maps are {grid[0]} x {grid[1]}, not {whose} {facts['events']['sensor_size'][0]} x "
                          f"{facts['events']['sensor_size'][1]}: give cmax solve --sensor-size {grid[0]} {grid[1]}")
         return lines
     if kind in ("dsec_timestamps", "dsec_flow_gt"):

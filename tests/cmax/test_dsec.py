@@ -72,6 +72,39 @@ def test_no_offset_pickles_and_a_sensor_size(tmp_path):
     assert len(DsecEvents(_write(tmp_path / "none.h5", x[:0], y[:0], t[:0], p[:0])).windows_by_time(0.03)) == 0
 
 
+def test_the_files_own_sensor_size_attribute(tmp_path):
+    """The events group's sensor_size attribute (this toolkit's addition, written by cmax convert --to dsec) is the
+    sensor where none is given (it was DSEC's 480 x 640 whatever the file's events); an explicit size that differs
+    is used, with one warning naming both; a bad attribute names the file; a file without one is DSEC's."""
+    import warnings
+
+    x, y, t, p = (a[:50] for a in _arrays())
+    path = _write(tmp_path / "events.h5", x % 346, y % 260, t, p)
+    with h5py.File(path, "a") as f:
+        f["events"].attrs[dsec.SENSOR_SIZE_ATTR] = np.array([260, 346], np.int64)
+    src = DsecEvents(path)
+    assert src.sensor_size == src.stored_sensor_size == (260, 346)
+    assert src.events(0, 50).sensor_size == (260, 346)
+    assert pickle.loads(pickle.dumps(src)).sensor_size == (260, 346)
+    with pytest.warns(UserWarning, match=r"events\.h5: sensor size 480 x 640 \(H x W\) given, but the file's events "
+                                         r"attribute sensor_size says 260 x 346; using 480 x 640$"):
+        given = DsecEvents(path, DSEC_SENSOR_SIZE).open()
+    assert given.sensor_size == DSEC_SENSOR_SIZE and given.stored_sensor_size == (260, 346)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # warned once: not again by a worker's copy, nor for the same size
+        assert pickle.loads(pickle.dumps(given)).events(0, 5).sensor_size == DSEC_SENSOR_SIZE
+        assert DsecEvents(path, (260, 346)).open().sensor_size == (260, 346)
+    for i, bad in enumerate((np.array([260, 0]), np.array([260.0, 346.0]), np.array([1, 2, 3]))):
+        bad_path = _write(tmp_path / f"bad{i}.h5", x, y, t, p)
+        with h5py.File(bad_path, "a") as f:
+            f["events"].attrs[dsec.SENSOR_SIZE_ATTR] = bad
+        with pytest.raises(DsecFormatError, match=rf"bad{i}\.h5: events attribute sensor_size: must be two positive "
+                                                  r"integers \[H, W\]"):
+            DsecEvents(bad_path).open()
+    plain = DsecEvents(_write(tmp_path / "plain.h5", x, y, t, p))
+    assert plain.stored_sensor_size is None and plain.sensor_size == DSEC_SENSOR_SIZE
+
+
 def test_bad_files_name_the_file_and_key(tmp_path):
     x, y, t, p = _arrays()
     with pytest.raises(DsecFormatError, match="no such file"):

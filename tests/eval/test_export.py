@@ -25,6 +25,30 @@ def sim(tmp_path_factory):
                     camera_scale=0.25)
 
 
+def test_a_dsec_file_of_another_sensor_keeps_its_size(sim, tmp_path, capsys):
+    """DSEC's format holds no sensor size: the file of a sequence that is not 480 x 640 (the simulator's) was read
+    back, and solved by ``cmax solve events.h5``, as DSEC's 480 x 640 unless --sensor-size was given."""
+    from cmax.dsec import DSEC_SENSOR_SIZE, SENSOR_SIZE_ATTR
+    from cmax.result_file import read_result
+
+    with MvsecData(sim["data"]) as d:
+        size = d.sensor_size
+    assert size != DSEC_SENSOR_SIZE
+    assert main(["convert", str(sim["data"]), "--to", "dsec", "--out", str(tmp_path)]) == 0
+    path = tmp_path / "events.h5"
+    with h5py.File(path, "r") as f:
+        stored = f["events"].attrs[SENSOR_SIZE_ATTR]
+    assert stored.dtype == np.int64 and stored.tolist() == list(size)
+    with DsecEvents(path) as ev:
+        assert ev.sensor_size == ev.stored_sensor_size == size
+    capsys.readouterr()
+    assert main(["solve", str(path), "--out", str(tmp_path / "r.h5"), "--window-events", "4000", "--no-progress"]) == 0
+    assert "DSEC's (the file holds none)" not in capsys.readouterr().err
+    assert read_result(tmp_path / "r.h5", load_flow=False).sensor_size == size
+    assert main(["info", str(path)]) == 0
+    assert f"sensor {size[0]} x {size[1]} (H x W, the file's sensor_size attribute)" in capsys.readouterr().out
+
+
 def test_ecd_folder_reads_back(sim, tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(export, "_CHUNK", 1000)  # (several chunks)
     out = tmp_path / "ecd"

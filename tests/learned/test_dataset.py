@@ -241,10 +241,10 @@ def test_sizes_are_integers_not_truncated(sim_file):
     assert (ds.num_events, ds.crop, ds.num_bins) == (N, CROP, 5)
 
 
-def test_a_dsec_event_file_gives_the_samples_of_the_same_events(sim_file, tmp_path, monkeypatch):
+def test_a_dsec_event_file_gives_the_samples_of_the_same_events(sim_file, tmp_path):
     """A DSEC ``events.h5`` (``cmax convert --to dsec``) samples as the MVSEC file of the same events (their times
-    rounded to DSEC's microseconds), on DSEC's sensor size (here the simulator's, patched in); one training step on
-    it runs and writes its checkpoint."""
+    rounded to DSEC's microseconds), on the file's own sensor size (the simulator's: the sensor_size attribute cmax
+    convert writes, not DSEC's 480 x 640); one training step on it runs and writes its checkpoint."""
     import cmax.dsec as dsec
     from eval.export import export_dsec
     from learned.dataset import open_event_file
@@ -252,7 +252,7 @@ def test_a_dsec_event_file_gives_the_samples_of_the_same_events(sim_file, tmp_pa
 
     with MvsecData(sim_file) as data:
         size = data.sensor_size
-    monkeypatch.setattr(dsec, "DSEC_SENSOR_SIZE", tuple(size))
+    assert tuple(size) != dsec.DSEC_SENSOR_SIZE
     h5 = export_dsec(sim_file, tmp_path / "events.h5")
     assert isinstance(open_event_file(h5), dsec.DsecEvents) and isinstance(open_event_file(sim_file), MvsecData)
     a = EventWindowDataset(sim_file, num_events=N, crop=CROP, num_bins=5, seed=3, random_crop=True, random_flip=True)
