@@ -84,6 +84,7 @@ __all__ = [
     "RunReport",
     "Window",
     "as_windows",
+    "check_parts",
     "lock_path_for",
     "parts_dir_for",
     "result_lock",
@@ -373,7 +374,8 @@ def _write_part(parts: Path, k: int, record: WindowRecord) -> None:
 
 
 def _read_part(path: Path) -> WindowRecord:
-    with np.load(path, allow_pickle=False) as z:
+    # (the file opened here: np.load of a path leaves it open where it is no zip, a truncated part)
+    with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:
         extras = {key[len("extra."):]: z[key] for key in z.files if key.startswith("extra.")}
         return WindowRecord(
             float(z["t0_s"]), float(z["t1_s"]), z["flow_px_per_s"], float(z["loss_before"]),
@@ -388,6 +390,25 @@ def _valid_part(path: Path, window: Window, sensor_size) -> bool:
         return False
     return (rec.t0_s == window.t0_s and rec.t1_s == window.t1_s and rec.event_i0 == window.e0
             and rec.event_i1 == window.e1 and rec.flow_px_per_s.shape == (2, *sensor_size))
+
+
+def check_parts(parts: str | os.PathLike, windows, sensor_size) -> tuple[set[int], list[int]]:
+    """``(done, damaged)``: the windows (indices into ``windows``, of a run on ``sensor_size``) whose part file in
+    the parts folder ``parts`` a resume reuses, and those whose part file it removes and solves again: one that
+    cannot be read whole (empty or truncated: a part is not flushed to the disk, see :func:`_write_part`), or that
+    holds another window or flow shape. Windows without a part file are in neither. Reads every part (as a resume
+    does); ``cmax info`` counts a run's parts with it."""
+    parts = Path(parts)
+    sensor_size = (int(sensor_size[0]), int(sensor_size[1]))
+    done, damaged = set(), []
+    for k, w in enumerate(as_windows(windows)):
+        path = _part_path(parts, k)
+        if path.exists():
+            if _valid_part(path, w, sensor_size):
+                done.add(k)
+            else:
+                damaged.append(k)
+    return done, damaged
 
 
 # -- workers --------------------------------------------------------------------------------------------
@@ -605,17 +626,12 @@ def _open_parts(out: Path, windows: list[Window], sensor_size, attrs: dict, resu
                                      f"({exc.strerror or exc})") from exc
         write_text_atomic(manifest_path, json.dumps(manifest))
 
-    done_ks = set()
-    for k, w in enumerate(windows):
+    done_ks, damaged = check_parts(parts, windows, sensor_size)
+    for k in damaged:
         path = _part_path(parts, k)
-        if path.exists():
-            if _valid_part(path, w, sensor_size):
-                done_ks.add(k)
-            else:
-                # stacklevel 3: the caller of run_windows / run_records
-                warnings.warn(f"{path}: unreadable or for another window; computing window {k} again",
-                              stacklevel=3)
-                path.unlink()
+        # stacklevel 3: the caller of run_windows / run_records
+        warnings.warn(f"{path}: unreadable or for another window; computing window {k} again", stacklevel=3)
+        path.unlink()
     if not fresh:
         _check_space(parts, len(windows) - len(done_ks), len(windows), sensor_size)
     return parts, done_ks

@@ -385,15 +385,25 @@ def _lines(path: Path) -> int:
 
 
 def _parts(path: Path) -> dict:
-    """An unfinished ``cmax solve`` / ``predict`` run: its windows and how many are done."""
+    """An unfinished ``cmax solve`` / ``predict`` run: its windows, how many are done and how many of their part
+    files are damaged (empty or truncated: a resume solves them again), as the driver tells them
+    (:func:`cmax.driver.check_parts`, which reads every part). Where the manifest holds no usable windows and
+    sensor size, the part files are counted as done and ``windows_damaged`` is None (nothing to check them by)."""
+    from cmax.driver import check_parts
+
     try:
         manifest = json.loads((path / "manifest.json").read_text(encoding="utf-8"))
     except ValueError as exc:
         raise InfoError(f"{path / 'manifest.json'}: not JSON ({exc})") from exc
     manifest = manifest if isinstance(manifest, dict) else {}
-    windows, attrs = manifest.get("windows"), manifest.get("attrs")
+    windows, attrs, size = manifest.get("windows"), manifest.get("attrs"), manifest.get("sensor_size")
+    try:
+        done, damaged = check_parts(path, windows, size)
+        done, damaged = len(done), len(damaged)
+    except (TypeError, ValueError, IndexError):  # (a manifest of no run: windows or sensor size missing)
+        done, damaged = sum(1 for _ in path.glob("[0-9]*.npz")), None
     return {"kind": "unfinished_run", "windows": len(windows) if isinstance(windows, list) else None,
-            "windows_done": sum(1 for _ in path.glob("[0-9]*.npz")),
+            "windows_done": done, "windows_damaged": damaged,
             "method": attrs.get("method") if isinstance(attrs, dict) else None}
 
 
@@ -486,6 +496,12 @@ def _seconds(entry: dict) -> str:
     return f", {entry['first_s']:.6f}-{entry['last_s']:.6f} s ({entry['last_s'] - entry['first_s']:.3f} s)"
 
 
+def _count(n, noun: str, plural: str | None = None, thousands: bool = True) -> str:
+    """``n`` and the noun in its number: ``"1 event"``, ``"78,830 events"`` (``thousands``: with separators)."""
+    number = f"{n:,}" if thousands else f"{n}"
+    return f"{number} {noun if n == 1 else plural or noun + 's'}"
+
+
 def _size(size) -> str:
     return "" if size is None else f", {size[0]} x {size[1]} (H x W)"
 
@@ -496,14 +512,14 @@ def format_info(facts: dict) -> list[str]:
     if kind == "events":
         unit = f", t read as {facts['time_unit']}" if "time_unit" in facts else ""
         lines = [f"{path}: events ({facts.get('format', 'npz')}{unit})",
-                 f"  {facts['events']:,} events{_seconds(facts)}{_size(facts['sensor_size'])}"]
+                 f"  {_count(facts['events'], 'event')}{_seconds(facts)}{_size(facts['sensor_size'])}"]
         if facts["events"]:
             lines.append(f"  {100 * facts['positive_fraction']:.1f} % positive; largest x {facts['max_x']:g}, "
                          f"y {facts['max_y']:g}")
         return lines
     if kind == "dsec_events":
         whose = "the file's sensor_size attribute" if facts["sensor_size_stored"] else "DSEC's: the file holds none"
-        return [f"{path}: DSEC event file", f"  {facts['events']:,} events{_seconds(facts)} (t_offset "
+        return [f"{path}: DSEC event file", f"  {_count(facts['events'], 'event')}{_seconds(facts)} (t_offset "
                 f"{facts['t_offset_us']} us), sensor {facts['sensor_size'][0]} x {facts['sensor_size'][1]} (H x W, "
                 f"{whose})"]
     if kind == "dsec_camera_folder":
@@ -522,11 +538,12 @@ def format_info(facts: dict) -> list[str]:
     if kind in ("dsec_timestamps", "dsec_flow_gt"):
         what = ("DSEC flow GT" if kind == "dsec_flow_gt" else "DSEC timestamp file") + (
             " (with file_index: a test sequence's)" if facts["file_index"] else "")
-        lines = [f"{path}: {what}", f"  {facts['windows']} windows{_seconds(facts)}, each "
+        lines = [f"{path}: {what}", f"  {_count(facts['windows'], 'window', thousands=False)}{_seconds(facts)}, each "
                  f"{facts['window_ms_min']:.1f}-{facts['window_ms_max']:.1f} ms"]
         if kind == "dsec_flow_gt":
             valid = facts["first_valid_fraction"]
-            lines.append(f"  {facts['pngs']} flow PNGs of {facts['shape'][0]} x {facts['shape'][1]} (H x W)"
+            lines.append(f"  {_count(facts['pngs'], 'flow PNG', thousands=False)} of {facts['shape'][0]} x "
+                         f"{facts['shape'][1]} (H x W)"
                          + ("" if valid is None else f"; the first valid on {100 * valid:.1f} % of its pixels"))
         return lines
     if kind == "dsec_flow_png":
@@ -536,8 +553,9 @@ def format_info(facts: dict) -> list[str]:
                 + ("" if mean is None else f"; flow mean {mean:.2f} px, largest {facts['max_flow_px']:.2f} px")]
     if kind == "png":
         channels = facts["shape"][2] if len(facts["shape"]) == 3 else 1
-        return [f"{path}: PNG image, {facts['shape'][0]} x {facts['shape'][1]} (H x W), {channels} channel(s) of "
-                f"{facts['bit_depth']} bits (not DSEC's flow encoding, which is 16-bit RGB)"]
+        return [f"{path}: PNG image, {facts['shape'][0]} x {facts['shape'][1]} (H x W), "
+                f"{_count(channels, 'channel')} of {facts['bit_depth']} bits (not DSEC's flow encoding, which is "
+                "16-bit RGB)"]
     if kind == "dsec_rectify_map":
         return [f"{path}: DSEC rectification map, {facts['sensor_size'][0]} x {facts['sensor_size'][1]} (H x W)",
                 f"  moves raw pixels by up to {facts['max_shift_px']:.2f} px; "
@@ -545,9 +563,10 @@ def format_info(facts: dict) -> list[str]:
     if kind == "mvsec_data":
         lines = [f"{path}: MVSEC data file"]
         for cam, e in facts["cameras"].items():
-            extra = [f"{e['grayscale_frames']} grayscale frames"] if "grayscale_frames" in e else []
+            extra = ([_count(e["grayscale_frames"], "grayscale frame", thousands=False)]
+                     if "grayscale_frames" in e else [])
             if e["imu"]:
-                imu = f"IMU ({e['imu_samples']:,} samples" if "imu_samples" in e else "IMU"
+                imu = f"IMU ({_count(e['imu_samples'], 'sample')}" if "imu_samples" in e else "IMU"
                 if "imu_rate_hz" in e:
                     imu += f", {e['imu_rate_hz']:.0f} Hz"
                 still = e.get("imu_still_start_s", 0.0)
@@ -555,7 +574,7 @@ def format_info(facts: dict) -> list[str]:
                     imu += (f"; its gyro looks still for the first {still:g} s: cmax solve --gyro --gyro-bias still 0 "
                             f"{max(still - 0.05, 0.05):g}")
                 extra.append(imu + (")" if "imu_samples" in e else ""))
-            lines.append(f"  {cam}: {e['events']:,} events{_seconds(e)}{_size(e.get('sensor_size'))}"
+            lines.append(f"  {cam}: {_count(e['events'], 'event')}{_seconds(e)}{_size(e.get('sensor_size'))}"
                          + (f"; {', '.join(extra)}" if extra else ""))
         return lines + [f"  warning: {w}" for w in facts.get("warnings", [])]
     if kind == "mvsec_gt":
@@ -568,7 +587,8 @@ def format_info(facts: dict) -> list[str]:
     if kind == "result":
         flagged = ", ".join(f"{k} {v}" for k, v in sorted(facts["flagged"].items()))
         lines = [f"{path}: result file, method {facts['method']}",
-                 f"  {facts['windows']} windows{_seconds(facts)}{_size(facts['sensor_size'])}",
+                 f"  {_count(facts['windows'], 'window', thousands=False)}{_seconds(facts)}"
+                 f"{_size(facts['sensor_size'])}",
                  f"  ok {facts['ok']}" + (f"; flagged: {flagged}" if flagged else "")]
         if np.isfinite(facts["mean_loss_reduction"]):
             lines.append(f"  mean loss reduction {100 * facts['mean_loss_reduction']:.1f} %, "
@@ -583,7 +603,8 @@ def format_info(facts: dict) -> list[str]:
             if key in facts:
                 lines.append(f"  {key}: {facts[key]}")
         plain = [f"{k} = {v}" for k, v in facts["settings"].items() if not isinstance(v, (dict, list))]
-        nested = [f"{k} ({len(v)} entries)" for k, v in facts["settings"].items() if isinstance(v, (dict, list))]
+        nested = [f"{k} ({_count(len(v), 'entry', 'entries')})" for k, v in facts["settings"].items()
+                  if isinstance(v, (dict, list))]
         lines.append(f"  settings: {', '.join(plain + nested)}")
         return lines
     if kind in ("checkpoint", "training_run"):
@@ -592,7 +613,7 @@ def format_info(facts: dict) -> list[str]:
                 else f"{path}: training run ({', '.join(facts['files'])})")
         lines = [head, f"  step {c['step']} of {c['steps']}, epoch {c['epoch']}; "
                        + ("resumable" if c["resumable"] else "weights only (not resumable)")
-                       + (f"; {c['parameters']:,} parameters" if c["parameters"] is not None else "")
+                       + (f"; {_count(c['parameters'], 'parameter')}" if c["parameters"] is not None else "")
                        + (f"; torch {c['torch_version']}" if c["torch_version"] else "")]
         if c["config"]:
             lines.append("  " + ", ".join(f"{k} = {v}" for k, v in c["config"].items()))
@@ -641,11 +662,17 @@ def format_info(facts: dict) -> list[str]:
             lines.append(f"  depth error, median-scaled (m) at {at}")
         return lines
     if kind == "unfinished_run":
-        return [f"{path}: part files of an unfinished run (method {facts['method']}): {facts['windows_done']} of "
-                f"{facts['windows']} windows done; run the command again with --resume to finish it"]
-    if kind == "unfinished_evaluation":
-        return [f"{path}: an unfinished evaluation: {facts['windows_done']} windows done; run cmax evaluate again "
+        total = facts["windows"]
+        done = (f"{facts['windows_done']} of {_count(total, 'window', thousands=False)} done" if total is not None
+                else f"{_count(facts['windows_done'], 'window', thousands=False)} done")
+        damaged = facts.get("windows_damaged")
+        if damaged:
+            done += f", {damaged} damaged (solved again on --resume)"
+        return [f"{path}: part files of an unfinished run (method {facts['method']}): {done}; run the command again "
                 "with --resume to finish it"]
+    if kind == "unfinished_evaluation":
+        return [f"{path}: an unfinished evaluation: {_count(facts['windows_done'], 'window', thousands=False)} done; "
+                "run cmax evaluate again with --resume to finish it"]
     if kind == "sequences":
         n = len(facts["sequences"])
         return [f"{path}: a folder of {n} sequence{'s' if n != 1 else ''}: {', '.join(facts['sequences'])}"]

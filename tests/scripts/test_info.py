@@ -50,6 +50,20 @@ def test_events_data_gt_result_and_evaluation(files, capsys):
     assert "  flow: aee 1, outlier_pct 0" in out  # the evaluation's AEE: the prediction is 1 px off
 
 
+def test_counts_of_one_are_singular(tmp_path, capsys):
+    """cmax info printed "1 events", "1 windows", "1 channel(s)": a count of one takes the singular."""
+    one = tmp_path / "one.npz"
+    np.savez(one, t=np.array([0.5]), x=np.array([1.0]), y=np.array([2.0]), p=np.array([1]),
+             sensor_size=np.array([4, 8]))
+    rc, out, err = cli(capsys, one)
+    assert rc == 0 and "\n  1 event, 0.500000-0.500000 s" in out, (out, err)
+    two = tmp_path / "two.npz"
+    np.savez(two, t=np.array([0.5, 0.7]), x=np.array([1.0, 2.0]), y=np.array([2.0, 3.0]), p=np.array([1, 0]),
+             sensor_size=np.array([4, 8]))
+    rc, out, err = cli(capsys, two)
+    assert rc == 0 and "\n  2 events, " in out, (out, err)
+
+
 def test_json_is_strict_and_matches_the_files(files, capsys):
     rc, out, err = cli(capsys, "--json", files["pred"], files["gt"])
     assert rc == 0, err
@@ -248,6 +262,23 @@ def test_unfinished_runs_and_a_folder_of_sequences(files, tmp_path, capsys, monk
     (tmp_path / "ev" / ".evaluate_parts" / "windows.jsonl").write_text('{"k": 0}\n{"k": 1}\n')
     rc, out, _ = cli(capsys, tmp_path / "ev")
     assert rc == 0 and "ev: an unfinished evaluation: 2 windows done; run cmax evaluate again with --resume" in out
+    # damaged parts (what a power loss leaves of a part not flushed: empty, truncated) were counted as done
+    parts = tmp_path / "r.h5.parts"
+    (parts / "0000001.npz").write_bytes(b"")
+    whole = (parts / "0000002.npz").read_bytes()
+    (parts / "0000002.npz").write_bytes(whole[:len(whole) // 2])
+    rc, out, err = cli(capsys, parts)
+    assert rc == 0 and out == (f"{parts}: part files of an unfinished run (method fake): 1 of 10 windows done, 2 "
+                               "damaged (solved again on --resume); run the command again with --resume to finish "
+                               "it\n"), (out, err)
+    rc, out, _ = cli(capsys, "--json", parts)
+    facts = json.loads(out)
+    assert rc == 0 and (facts["windows_done"], facts["windows_damaged"]) == (1, 2)
+    monkeypatch.undo()
+    with pytest.warns(UserWarning, match="unreadable or for another window") as caught:  # as the resume finds them
+        report = run_windows(fake_solver, InMemorySource(ev), windows, tmp_path / "r.h5", attrs={"method": "fake"},
+                             progress=False, resume=True)
+    assert len(caught) == 2 and (report.reused, report.computed) == (1, 9)
 
 
 def test_a_metrics_json_of_another_format_or_a_newer_version_is_refused(files, tmp_path, capsys):
@@ -388,8 +419,8 @@ def test_dsec_flow_files(tmp_path, capsys):
         f["rectify_map"] = m
     rc, out, err = cli(capsys, csv, tmp_path / "grey.png", tmp_path / "rectify_map.h5")
     assert rc == 0, err
-    assert "DSEC timestamp file (with file_index: a test sequence's)" in out
-    assert "grey.png: PNG image, 3 x 2 (H x W), 1 channel(s) of 8 bits" in out
+    assert "DSEC timestamp file (with file_index: a test sequence's)\n  1 window, " in out  # (not "1 windows")
+    assert "grey.png: PNG image, 3 x 2 (H x W), 1 channel of 8 bits" in out
     assert "DSEC rectification map, 4 x 5 (H x W)\n  moves raw pixels by up to 3.00 px; 25.0 % of them land outside" \
         in out  # (x + 0.75 puts column 4 beyond 4.5, and (0, 0) goes to -3: 5 of 20)
     (root / "forward" / "000002.png").unlink()
@@ -419,5 +450,5 @@ def test_a_dsec_camera_folder(tmp_path, capsys):
     (d / "flow" / "forward_timestamps.txt").write_text("5000000, 5000010\n")
     rc, out, err = cli(capsys, d)
     assert rc == 0 and "(events.h5, rectify_map.h5, flow/)" in out and "DSEC rectification map, 4 x 5" in out
-    assert "DSEC flow GT\n    1 windows" in out
+    assert "DSEC flow GT\n    1 window, " in out and "    1 flow PNG of 4 x 5" in out
     assert "the maps are 4 x 5, not DSEC's 480 x 640: give cmax solve --sensor-size 4 5" in out
