@@ -7,7 +7,8 @@ must expose ``flow_px_per_s`` (2, H, W) [px/s], ``loss_before``, ``loss_after``,
 extra arrays of the result file: those returned by a method ``extra_arrays() -> {name: array}`` when
 the result has one, otherwise every other field of a dataclass result holding an array or a number
 (so a rotation solver returning a dataclass with ``angular_velocity_rad_per_s`` (3,) needs nothing
-more). See :func:`result_to_record`.
+more). See :func:`result_to_record`. Extras are floats or signed integers: a flagged window's are NaN / -1
+in the result file, and a bool or unsigned extra, which has no such value, is the window's ``error``.
 
 An *event source* gives a window's events by index range: ``sensor_size`` (H, W), ``num_events`` and
 ``events(i0, i1) -> Events``. :class:`InMemorySource` wraps loaded events; ``cmax.mvsec.MvsecData``
@@ -212,6 +213,9 @@ def _extras_of(result) -> dict:
         arr = np.asarray(value)
         if arr.dtype.kind not in "biuf":
             raise TypeError(f"extra array {name!r} must be numeric, got dtype {arr.dtype}")
+        if arr.dtype.kind in "bu":  # (refused now, not by the result file's writer once every window is solved)
+            raise TypeError(f"extra array {name!r} has dtype {arr.dtype}, which the result file cannot mark a "
+                            "flagged window in (cmax.result_file); return it as int64 or as a float")
         out[str(name)] = arr
     return out
 

@@ -21,6 +21,12 @@ any other dataset      (K, ...)               an extra per-window array of the s
                                               ``extra_keys`` attribute
 =====================  =====================  ==========================================================
 
+An extra holds, for a window without it (a flagged window: the solver did not run), NaN where it is floating
+point and -1 where it is a signed integer (:class:`ResultWriter`'s ``fill``). A bool or unsigned extra has no
+such value (False / 0 would read as a real answer), so :class:`ResultWriter` refuses one unless its fill is
+given explicitly: a solver returns flags and counts as int64 (or floats) instead; none of the built-in ones
+returns either dtype, and :mod:`cmax.driver` flags the windows of a solver that does.
+
 Attributes: ``format = "cmax-result"``, ``format_version``, ``attrs_json`` (every setting: method name,
 solver settings, source file, windowing options, as JSON, read back exactly) and the same settings
 flattened into plain attributes (``solver.patch_size`` ...) for tools such as ``h5dump``.
@@ -196,7 +202,9 @@ class ResultWriter:
         attrs: settings (JSON-able dict; nested dicts allowed), stored as described in the module doc.
         extra_specs: ``{name: (shape, dtype)}`` of the extra per-window arrays (shape without K).
         fill: ``{name: value}`` fill value of extras for windows that do not have them (default NaN for
-            floating dtypes, -1 for integers).
+            floating dtypes, -1 for signed integers; bool and unsigned extras have no default, which a window's
+            real value could not be told from, and are refused here unless ``fill`` names theirs: module
+            docstring). A fill the extra's dtype cannot hold is refused.
 
     Use as a context manager: the file is committed when the block ends normally and the temporary
     file removed when it raises.
@@ -215,10 +223,12 @@ class ResultWriter:
         self.num_windows, self.sensor_size = k, (h, w)
         self.attrs = to_jsonable(dict(attrs or {}))
         self.extra_specs = {}
+        fill = dict(fill or {})
         for name, (shape, dtype) in (extra_specs or {}).items():
             if name in _RESERVED or "/" in name or not name:
                 raise ResultFileError(f"extra array name {name!r} is reserved or invalid")
             self.extra_specs[name] = (tuple(int(s) for s in shape), np.dtype(dtype))
+            _check_fill(name, np.dtype(dtype), fill)
         self._written = np.zeros(k, dtype=bool)
         # (uncompressed: lzf saves little on float flows; HDF5 can crash the process on a full disk); the room a
         # killed run's temporaries took is free again first
@@ -230,7 +240,7 @@ class ResultWriter:
         self._tmp = make_temp(self.path)
         try:
             self._f = h5py.File(self._tmp, "w")
-            self._create(fill or {})
+            self._create(fill)
         except BaseException:
             self.abort()
             raise
@@ -330,13 +340,35 @@ class ResultWriter:
             self.abort()
 
 
+def _check_fill(name: str, dtype: np.dtype, fill: dict) -> None:
+    """ResultFileError for an extra of ``dtype`` whose fill (``fill[name]``, else the default) is missing (bool
+    and unsigned: no value tells a window without it from a real answer) or not a value of the dtype."""
+    if name not in fill:
+        if dtype.kind in "bu":
+            raise ResultFileError(
+                f"extra array {name!r} has dtype {dtype}, which holds no value for a window without it (a flagged "
+                f"window would read as {'False' if dtype.kind == 'b' else '0'}, a real answer); store it as int64 "
+                "(-1 there) or as a float (NaN there), or give the writer its fill explicitly")
+        return
+    value = fill[name]
+    try:
+        stored = np.asarray(value).astype(dtype)
+        ok = np.asarray(value).shape == () and (stored == value or (np.isnan(stored) and np.isnan(value)))
+    except (TypeError, ValueError, OverflowError):
+        ok = False
+    if not ok:
+        raise ResultFileError(f"extra array {name!r}: fill {value!r} is not a value of its dtype {dtype}")
+
+
 def write_result(path: str | os.PathLike, result: SolveResult) -> Path:
-    """Write a whole in-memory :class:`SolveResult` (atomic)."""
+    """Write a whole in-memory :class:`SolveResult` (atomic). (Every window has every extra: a bool or unsigned
+    extra needs no fill here, and the writer is given 0, which no window keeps.)"""
     if result.flow_px_per_s is None:
         raise ResultFileError("write_result needs flow_px_per_s (read the result with load_flow=True)")
     k = len(result)
     specs = {n: (np.asarray(v).shape[1:], np.asarray(v).dtype) for n, v in result.extras.items()}
-    with ResultWriter(path, k, result.sensor_size, result.attrs, specs) as writer:
+    fill = {n: 0 for n, (_, dtype) in specs.items() if dtype.kind in "bu"}
+    with ResultWriter(path, k, result.sensor_size, result.attrs, specs, fill) as writer:
         for i in range(k):
             writer.write(i, WindowRecord(
                 float(result.t0_s[i]), float(result.t1_s[i]), result.flow_px_per_s[i],

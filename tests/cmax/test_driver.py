@@ -516,6 +516,32 @@ def test_a_second_run_on_the_same_result_is_refused_and_a_killed_runs_lock_holds
         assert path == lock
 
 
+@dataclass
+class _FlagResult(FakeResult):
+    hit: np.ndarray = field(default_factory=lambda: np.array(True))
+
+
+def _flag_solver(events, t0_s, t1_s, sensor_size, dtype=np.bool_):
+    r = fake_solver(events, t0_s, t1_s, sensor_size)
+    return _FlagResult(**{f.name: getattr(r, f.name) for f in dataclasses.fields(r)}, hit=np.ones(2, dtype))
+
+
+@pytest.mark.parametrize("dtype", [np.bool_, np.uint8])
+def test_a_bool_or_unsigned_extra_is_the_windows_error(tmp_path, dtype):
+    """A solver's bool or unsigned extra was stored, and a flagged window's then read as real data (the result
+    file's fill, -1, is True as a bool and 255 as a uint8): such an extra is now the window's error, naming it."""
+    ev = _events()
+    windows = windows_by_time(ev, 0.05)
+    windows[1] = Window(windows[1].t0_s, windows[1].t1_s, windows[1].e0, windows[1].e0)  # (flagged: no events)
+    out = tmp_path / "r.h5"
+    run_windows(partial(_flag_solver, dtype=dtype), InMemorySource(ev), windows, out, progress=False)
+    r = read_result(out, load_flow=False)
+    assert "hit" not in r.extras and r.status[1] == "too_few_events"
+    want = (f"error: TypeError: extra array 'hit' has dtype {np.dtype(dtype)}, which the result file cannot mark a "
+            "flagged window in (cmax.result_file); return it as int64 or as a float")
+    assert [s for k, s in enumerate(r.status) if k != 1] == [want] * (len(windows) - 1)
+
+
 def test_existing_output_and_settings_mismatch(tmp_path):
     ev = _events(500, 0.05)
     windows = windows_by_time(ev, 0.01)

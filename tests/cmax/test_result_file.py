@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
+import re
 
 import h5py
 import numpy as np
@@ -156,6 +158,36 @@ def test_streaming_writer_fills_extras_of_windows_without_them(tmp_path):
     assert np.all(np.isnan(r.extras["angular_velocity_rad_per_s"][0]))
     assert r.extras["evaluations"].tolist() == [-1, 7]
     np.testing.assert_array_equal(r.flow_px_per_s[1], 1.0)
+
+
+def test_bool_and_unsigned_extras_need_an_explicit_fill(tmp_path):
+    """A window without an extra was filled with -1 whatever the dtype: a bool extra stored it as True and a uint8
+    one as 255 (or 0), values a real window holds, so a flagged window read as real data. Such extras are refused
+    (naming the extra, suggesting int64 or a float) unless their fill is given; a fill the dtype cannot hold too."""
+    flagged = WindowRecord(0.0, 1.0, np.zeros((2, H, W)), np.nan, np.nan, 0.0, 0, 1, "too_few_events")
+    for dtype, shown in ((np.bool_, "False"), (np.uint8, "0"), (np.uint64, "0")):
+        with pytest.raises(ResultFileError, match=(
+                rf"^extra array 'hit' has dtype {np.dtype(dtype)}, which holds no value for a window without it \(a "
+                rf"flagged window would read as {shown}, a real answer\); store it as int64 \(-1 there\) or as a "
+                r"float \(NaN there\), or give the writer its fill explicitly$")):
+            ResultWriter(tmp_path / "b.h5", 1, (H, W), extra_specs={"hit": ((), dtype)})
+        assert not list(tmp_path.iterdir())  # (refused before any file)
+    for dtype, fill in ((np.uint8, -1), (np.int64, 1.5), (np.bool_, 2), (np.uint8, "x")):
+        with pytest.raises(ResultFileError, match=rf"^extra array 'hit': fill {re.escape(repr(fill))} is not a value "
+                                                  rf"of its dtype {np.dtype(dtype)}$"):
+            ResultWriter(tmp_path / "b.h5", 1, (H, W), extra_specs={"hit": ((), dtype)}, fill={"hit": fill})
+    path = tmp_path / "u.h5"  # an explicit fill is the caller's: stored as given
+    with ResultWriter(path, 2, (H, W), extra_specs={"hit": ((), np.uint8)}, fill={"hit": 200}) as writer:
+        writer.write(0, flagged)
+        writer.write(1, dataclasses.replace(flagged, status="ok", extras={"hit": np.uint8(3)}))
+    assert read_result(path, load_flow=False).extras["hit"].tolist() == [200, 3]
+    # a whole in-memory result has every window's value: written as it is, with its dtype
+    whole = read_result(path)
+    whole.extras["mask"] = np.array([True, False])
+    write_result(tmp_path / "w.h5", whole)
+    back = read_result(tmp_path / "w.h5", load_flow=False)
+    assert back.extras["mask"].dtype == np.bool_ and back.extras["mask"].tolist() == [True, False]
+    assert back.extras["hit"].dtype == np.uint8 and back.extras["hit"].tolist() == [200, 3]
 
 
 def test_writer_errors_leave_nothing_behind(tmp_path):
