@@ -16,7 +16,9 @@ solve on rectified events) and ``time_shift_s`` Kalibr's ``timeshift_cam_imu`` (
 The window's value is the time average of the piecewise-linear gyro signal over ``[t0, t1]`` (the
 samples' trapezoids, interpolated at the ends): to first order in the window's rotation, the constant
 body rate of the solvers' constant-velocity model that turns the camera as the gyro's rates do. A window the samples
-do not cover has none (the solver flags it ``no_gyro``).
+do not cover has none (the solver flags it ``no_gyro``), nor one that meets a gap between two samples longer than
+``max_gap_s`` (default :data:`MAX_GAP_S`, 50 ms: an IMU's dropout, across which the straight line between its
+samples is no measurement; a DAVIS's IMU samples at about 1 kHz).
 
 Measured on the simulator (its IMU is ideal), ``benchmarks/README.md``, section "The rotation from the
 gyroscope".
@@ -31,10 +33,12 @@ import numpy as np
 from ._text import read_timed_rows
 from .events import _number
 
-__all__ = ["GyroError", "GyroRotation", "NO_GYRO", "estimate_bias", "read_imu_txt", "still_start"]
+__all__ = ["GyroError", "GyroRotation", "MAX_GAP_S", "NO_GYRO", "estimate_bias", "read_imu_txt", "still_start"]
 
 #: Status of a window the gyroscope's samples do not cover.
 NO_GYRO = "no_gyro"
+#: The longest gap between two gyro samples a window may meet (s; ``GyroRotation(max_gap_s=...)``).
+MAX_GAP_S = 0.05
 
 
 class GyroError(ValueError):
@@ -51,9 +55,12 @@ class GyroRotation:
         rotation: (3, 3) IMU-to-camera rotation ``R`` (default identity).
         bias: (3,) gyro bias in rad/s, IMU frame, subtracted before ``R`` (default zero).
         time_shift_s: ``t_imu = t_cam + time_shift_s`` (Kalibr's ``timeshift_cam_imu``; default 0).
+        max_gap_s: a window meeting a longer gap between two samples has no rate (:meth:`covers`; default
+            :data:`MAX_GAP_S`; ``inf``: any gap is bridged by the straight line between its samples).
     """
 
-    def __init__(self, gyro, ts, rotation=None, bias=None, time_shift_s: float = 0.0) -> None:
+    def __init__(self, gyro, ts, rotation=None, bias=None, time_shift_s: float = 0.0,
+                 max_gap_s: float = MAX_GAP_S) -> None:
         g, t = np.asarray(gyro), np.asarray(ts)
         for name, a in (("gyro", g), ("ts", t)):  # (numeric strings were read, complex parts dropped, bools 0 / 1)
             if a.dtype.kind not in "iuf":
@@ -84,7 +91,10 @@ class GyroRotation:
         shift = _number(time_shift_s, "time_shift_s")  # (float() read the string "0.1", True as 1 s)
         if not np.isfinite(shift):
             raise GyroError(f"time_shift_s must be finite, got {time_shift_s!r}")
-        self.rotation, self.bias, self.time_shift_s = R, b, shift
+        gap = _number(max_gap_s, "max_gap_s")
+        if not gap > 0:  # (inf is fine: no gap is too long)
+            raise GyroError(f"max_gap_s must be > 0 seconds (inf: no limit), got {max_gap_s!r}")
+        self.rotation, self.bias, self.time_shift_s, self.max_gap_s = R, b, shift, gap
         self.ts, self._gyro = t, g
         # the running integral of the (bias-free, camera-frame) rate at each sample: the trapezoids
         self._rate = (g - b) @ R.T
@@ -103,9 +113,26 @@ class GyroRotation:
         return self._integral[i] + self._rate[i] * dt + 0.5 * slope * dt * dt
 
     def covers(self, t0_s: float, t1_s: float) -> bool:
-        """Whether the samples span ``[t0_s, t1_s]`` (camera clock; real numbers, else a TypeError)."""
+        """Whether the samples span ``[t0_s, t1_s]`` (camera clock; real numbers, else a TypeError) without a gap
+        longer than ``max_gap_s`` between the samples that bracket it."""
         a, b = _number(t0_s, "t0_s") + self.time_shift_s, _number(t1_s, "t1_s") + self.time_shift_s
-        return bool(self.ts[0] <= a and b <= self.ts[-1])
+        if not (self.ts[0] <= a and b <= self.ts[-1]):
+            return False
+        if b == a:  # an instant: on a sample, that sample's rate; else the interval holding it
+            j = int(np.searchsorted(self.ts, a))
+            if self.ts[j] == a:
+                return True
+            return bool(self.ts[j] - self.ts[j - 1] <= self.max_gap_s)
+        # the sample intervals overlapping (a, b): from the one holding a to the last that starts before b
+        i0 = self._segment(a)
+        i1 = int(np.searchsorted(self.ts, b, side="left")) - 1
+        return bool(np.all(np.diff(self.ts[i0:i1 + 2]) <= self.max_gap_s))
+
+    def longest_gap(self) -> tuple[float, float]:
+        """``(seconds, start)``: the longest gap between two samples and where it starts (IMU clock)."""
+        d = np.diff(self.ts)
+        i = int(np.argmax(d))
+        return float(d[i]), float(self.ts[i])
 
     def __call__(self, t0_s: float, t1_s: float) -> np.ndarray | None:
         """The mean rate (3,) rad/s over ``[t0_s, t1_s]`` (camera clock; ``t1_s > t0_s``), None where the
@@ -146,12 +173,13 @@ class GyroRotation:
 
     def with_bias(self, bias) -> GyroRotation:
         """The same samples, frame and clock with another ``bias`` (rad/s, IMU frame)."""
-        return GyroRotation(self._gyro, self.ts, self.rotation, bias, self.time_shift_s)
+        return GyroRotation(self._gyro, self.ts, self.rotation, bias, self.time_shift_s, self.max_gap_s)
 
     def settings(self) -> dict:
         """What a result file records of it."""
         return {"rotation_source": "gyro", "imu_to_camera_rotation": self.rotation.tolist(),
-                "gyro_bias_rad_per_s": self.bias.tolist(), "time_shift_s": self.time_shift_s}
+                "gyro_bias_rad_per_s": self.bias.tolist(), "time_shift_s": self.time_shift_s,
+                "max_gap_s": self.max_gap_s}
 
 
 def estimate_bias(gyro: GyroRotation, windows, vision_rates, with_error: bool = False):

@@ -256,6 +256,10 @@ def _add_solve(p: argparse.ArgumentParser) -> None:
                         f"solve of the angular velocity on {GYRO_BIAS_WINDOWS} windows spread over the run; "
                         "still T0 T1: the gyro's mean over T0..T1 s from its first sample, a span the camera is "
                         "known to stand still in (MVSEC's indoor_flying starts on the floor)")
+    p.add_argument("--gyro-max-gap-ms", type=float, default=None, metavar="MS",
+                   help="with --gyro: windows that meet a gap of more than MS ms between two gyro samples (an IMU "
+                        "dropout) are flagged no_gyro, not given the straight line across it (default "
+                        "50; inf: no limit)")
     p.add_argument("--stereo-max-offset-ms", type=float, default=None, metavar="MS",
                    help="stereo-egomotion: refuse a file whose right camera's event rate clearly follows the "
                         "left's more than MS ms apart (a clock offset; cmax.stereo_sync; default "
@@ -573,7 +577,9 @@ def _gyro_rotation(args, source, calib, camera_name: str):
     # auto: estimated once the solver is made; still: from the samples, below
     bias = None if args.gyro_bias == ["auto"] or still else args.gyro_bias
     try:
-        gyro = GyroRotation(imu[0], imu[1], rotation=R, bias=bias, time_shift_s=shift)
+        gyro = GyroRotation(imu[0], imu[1], rotation=R, bias=bias, time_shift_s=shift,
+                            **({} if getattr(args, "gyro_max_gap_ms", None) is None
+                               else {"max_gap_s": args.gyro_max_gap_ms * 1e-3}))
         if still:
             t0, t1 = args.gyro_bias[1:]
             bias, spread, n = gyro.still_bias(t0, t1)
@@ -796,6 +802,12 @@ def _check_solve_args(args) -> None:
         raise CliError("--imu needs --gyro")
     if args.imu is not None and args.gyro_imu is not None:
         raise CliError("--imu names the IMU's file; --gyro-imu, an MVSEC file's DAVIS: give one")
+    if args.gyro_max_gap_ms is not None:
+        if not args.gyro:
+            raise CliError("--gyro-max-gap-ms needs --gyro")
+        if not args.gyro_max_gap_ms > 0:  # (inf: no limit)
+            raise CliError(f"--gyro-max-gap-ms must be a positive number of milliseconds (inf: no limit), got "
+                           f"{args.gyro_max_gap_ms}")
     if args.gyro_bias is not None:
         if not args.gyro:
             raise CliError("--gyro-bias needs --gyro")
@@ -1156,8 +1168,11 @@ def _no_gyro_message(solver, result) -> str:
     gyro = _mono_core(solver).rotation_source
     n = sum(st == NO_GYRO for st in result.status)
     others = ", the others for their events" if n < len(result) else ""
+    gap, at = gyro.longest_gap()
+    gaps = (f"; their longest gap between two samples is {gap * 1e3:.4g} ms (from {at - gyro.time_shift_s:.6f} s), "
+            f"over --gyro-max-gap-ms {gyro.max_gap_s * 1e3:g}" if gap > gyro.max_gap_s else "")
     return (f"--gyro: the IMU's samples cover none of the windows ({n} of {len(result)} flagged no_gyro{others}): "
-            + _spans_text(gyro, result.t0_s, result.t1_s))
+            + _spans_text(gyro, result.t0_s, result.t1_s) + gaps)
 
 
 def _spans_text(gyro, t0s, t1s) -> str:

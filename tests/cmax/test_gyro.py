@@ -51,6 +51,39 @@ def test_frame_bias_time_shift_and_coverage():
     np.testing.assert_allclose(s["imu_to_camera_rotation"], R)
 
 
+def test_a_window_meeting_a_gap_in_the_samples_has_no_rate():
+    """An IMU dropout (no samples for 0.2 s): a window inside it or across it was given the straight line between
+    the samples on either side, as if measured. Such a window now has none (the solver flags it no_gyro); the
+    windows around it keep theirs, and max_gap_s = inf bridges the gap as before. Against a naive rule: the
+    sample intervals a window [a, b] meets (those overlapping it; the one holding a zero-length window's instant)."""
+    ts = np.concatenate([np.arange(0.0, 0.5, 0.001), np.arange(0.7, 1.2, 0.001)])  # 1 kHz, 0.5-0.7 s missing
+    g = GyroRotation(np.tile([0.1, 0.2, 0.3], (ts.size, 1)), ts)
+    assert g.max_gap_s == 0.05 and g.settings()["max_gap_s"] == 0.05
+    assert g.longest_gap() == pytest.approx((0.201, 0.499))
+
+    def naive(a, b):
+        if not (ts[0] <= a and b <= ts[-1]):
+            return False
+        # (an instant on a sample is that sample's own rate: no interval is met)
+        meets = [(ts[i] < b and ts[i + 1] > a) or (a == b and ts[i] < a < ts[i + 1]) for i in range(ts.size - 1)]
+        return all(ts[i + 1] - ts[i] <= 0.05 for i in range(ts.size - 1) if meets[i])
+
+    rng = np.random.default_rng(0)
+    spans = [(0.1, 0.2), (0.45, 0.499), (0.45, 0.5), (0.55, 0.6), (0.4, 0.8), (0.699, 0.75), (0.7, 0.75), (0.6, 0.6),
+             (0.499, 0.499), (0.7, 0.7)] + [tuple(sorted(rng.uniform(0.0, 1.2, 2))) for _ in range(300)]
+    for a, b in spans:
+        assert g.covers(a, b) == naive(a, b), (a, b)
+        assert (g(a, b) is None) == (not naive(a, b))
+    assert g(0.55, 0.6) is None and g(0.4, 0.8) is None
+    np.testing.assert_allclose(g(0.1, 0.2), [0.1, 0.2, 0.3])
+    bridged = GyroRotation(g._gyro, ts, max_gap_s=np.inf)
+    np.testing.assert_allclose(bridged(0.55, 0.6), [0.1, 0.2, 0.3])
+    assert g.with_bias([0.0, 0.0, 0.01]).max_gap_s == 0.05  # (kept by a new bias)
+    for bad in (0.0, -1.0, np.nan):
+        with pytest.raises(GyroError, match="max_gap_s must be > 0 seconds"):
+            GyroRotation(g._gyro, ts, max_gap_s=bad)
+
+
 def test_bad_samples_and_settings():
     ts = np.linspace(0.0, 1.0, 5)
     ok = np.zeros((5, 3))
@@ -97,7 +130,7 @@ def test_bad_samples_and_settings():
     for bad in (np.nan, "ten", 2.5):
         with pytest.raises(TypeError, match="min_samples must be an integer"):
             GyroRotation(ok, ts).still_bias(0.0, 1.0, bad)
-    assert GyroRotation(ok.astype(np.int64), np.arange(5))(1, 3).tolist() == [0.0, 0.0, 0.0]  # (integers: fine)
+    assert GyroRotation(ok.astype(np.int64), np.arange(5), max_gap_s=np.inf)(1, 3).tolist() == [0.0, 0.0, 0.0]  # (ints)
 
 
 def _box_scene():

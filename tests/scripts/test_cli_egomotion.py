@@ -908,6 +908,57 @@ def test_gyro_errors_of_the_imu_name_the_file_and_its_keys(sim, tmp_path, capsys
     assert not out.exists() and not (tmp_path / "r.h5.parts").exists()
 
 
+def test_gyro_dropout_windows_are_flagged_not_bridged(sim, tmp_path, capsys):
+    """An IMU dropout (the samples of 0.12 s missing mid-file): the windows that meet it were given the straight
+    line between the samples either side as their rotation. They are flagged no_gyro now, the others keep the
+    gyro's rate; --gyro-max-gap-ms sets the longest gap allowed (inf bridges it, as before) and is recorded."""
+    from cmax.gyro import GyroRotation
+    from cmax.mvsec import MvsecData
+
+    with MvsecData(sim["data"]) as d:
+        imu, ts = d.imu()
+    mid = 0.5 * (ts[0] + ts[-1])
+    keep = np.abs(ts - mid) > 0.06
+
+    def dropout(f):
+        for key, value in (("imu", imu[keep]), ("imu_ts", ts[keep])):
+            del f[f"davis/left/{key}"]
+            f[f"davis/left/{key}"] = value
+
+    data = _copy_with(sim["data"], tmp_path / "dropout_data.hdf5", dropout)
+    gap_lo, gap_hi = ts[~keep][0] - 1e-3, ts[~keep][-1] + 1e-3  # (the samples either side, 1 kHz)
+    out = tmp_path / "r.h5"
+    rc, _, err = cli(capsys, "solve", data, "--out", out, "--method", "egomotion", "--calib", sim["calib_dir"],
+                     "--no-progress", "--frame-step", 6, "--gyro")
+    assert rc == 0, err
+    res = read_result(out, load_flow=False)
+    meets = (res.t0_s < gap_hi) & (res.t1_s > gap_lo)
+    assert meets.any() and not meets.all()
+    assert all(st == "no_gyro" for st in np.array(res.status)[meets])
+    assert "no_gyro" not in np.array(res.status)[~meets]
+    gyro = GyroRotation(imu[keep], ts[keep])
+    for k in np.flatnonzero(np.array(res.status) == "ok"):
+        np.testing.assert_allclose(res.extras["angular_velocity_rad_per_s"][k], gyro(res.t0_s[k], res.t1_s[k]),
+                                   rtol=1e-9, atol=1e-12)
+    assert res.attrs["rotation_source"]["max_gap_s"] == 0.05
+    rc, _, err = cli(capsys, "solve", data, "--out", tmp_path / "bridged.h5", "--method", "egomotion", "--calib",
+                     sim["calib_dir"], "--no-progress", "--frame-step", 6, "--gyro", "--gyro-max-gap-ms", "200")
+    bridged = read_result(tmp_path / "bridged.h5", load_flow=False)
+    assert rc == 0 and "no_gyro" not in bridged.status and bridged.attrs["rotation_source"]["max_gap_s"] == 0.2
+    for bad, message in ((("--gyro-max-gap-ms", "0"), "--gyro-max-gap-ms must be a positive number of milliseconds"),
+                         (("--gyro-max-gap-ms", "nan"), "--gyro-max-gap-ms must be a positive number")):
+        rc, _, err = cli(capsys, "solve", data, "--out", tmp_path / "x.h5", "--method", "egomotion", "--calib",
+                         sim["calib_dir"], "--no-progress", "--gyro", *bad)
+        assert rc == 2 and message in err, err
+    rc, _, err = cli(capsys, "solve", data, "--out", tmp_path / "x.h5", "--method", "egomotion", "--calib",
+                     sim["calib_dir"], "--no-progress", "--gyro-max-gap-ms", "10")
+    assert rc == 2 and "--gyro-max-gap-ms needs --gyro" in err
+    # a gap over every window: the run's error says so
+    rc, _, err = cli(capsys, "solve", data, "--out", tmp_path / "tight.h5", "--method", "egomotion", "--calib",
+                     sim["calib_dir"], "--no-progress", "--frame-step", 6, "--gyro", "--gyro-max-gap-ms", "1e-3")
+    assert rc == 1 and "their longest gap between two samples is" in err and "over --gyro-max-gap-ms 0.001" in err, err
+
+
 def test_gyro_that_covers_no_window_fails_the_run(sim, tmp_path, capsys):
     """An IMU on another clock (its samples 1000 s after the events): every window is flagged no_gyro, and the
     run says so and exits 1, as a run whose every window failed does (it exited 0, as if it had worked); the
