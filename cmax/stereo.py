@@ -106,6 +106,8 @@ moving indoor dt = 1 windows of seed 1, none of 14.
 
 from __future__ import annotations
 
+import math
+import numbers
 import time
 from dataclasses import replace
 
@@ -273,6 +275,8 @@ class StereoEgomotionSolver:
         self.config = config
         self.speeds = speeds
         self.blur_px = float(blur_px)
+        if not (self.blur_px >= 0 and math.isfinite(self.blur_px)):  # (NaN turned the blur off without a word)
+            raise ValueError(f"blur_px must be a finite number >= 0 of pixels, got {blur_px!r}")
         # a known rotation (cmax.gyro) holds w fixed in the monocular solve and in the motion refinement
         self.mono = EgomotionSolver(left, config, rotation_source=rotation_source)
         self.patch_px = int(patch_px)
@@ -287,8 +291,10 @@ class StereoEgomotionSolver:
         width = left.sensor_size[1]
         if max_disparity_px is None:
             max_disparity_px = min(48, width - 1)
-        if not 2 <= int(max_disparity_px) < width:
-            raise ValueError(f"max_disparity_px must be in [2, {width}) (the image width), got {max_disparity_px}")
+        if (isinstance(max_disparity_px, bool) or not isinstance(max_disparity_px, numbers.Integral)
+                or not 2 <= max_disparity_px < width):  # (5.7 was taken as 5)
+            raise ValueError(f"max_disparity_px must be a whole number in [2, {width}) (the image width), got "
+                             f"{max_disparity_px!r}")
         radius = _radii(match_radius)  # ValueError naming the radius
         shift = _shift_sizes(match_shift_window)  # ValueError naming shift_window
         if not (-1.0 <= match_min_ncc <= 1.0 and -1.0 <= min_median_ncc <= 1.0 and 0.0 <= min_matched_fraction <= 1.0):

@@ -34,6 +34,7 @@ was inconclusive at every shift: its halves' rates hardly correlate after the fi
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -117,8 +118,8 @@ def estimate_stereo_offset(left: MvsecData, right: MvsecData, max_lag_s: float =
     docstring), or None when the cameras share too little time (under ``2 max_lag_s`` + :data:`MIN_CORE_S`
     (0.5 s) + the filters' edges (2 x 145 ms): about 1.09 s at the defaults) or too few events (under
     2,000 on either side in the stretches used)."""
-    if not max_lag_s > 0:
-        raise ValueError(f"max_lag_s must be > 0, got {max_lag_s}")
+    if not (max_lag_s > 0 and math.isfinite(max_lag_s)):  # (inf was round()'s OverflowError)
+        raise ValueError(f"max_lag_s must be a finite number > 0 of seconds, got {max_lag_s}")
     if left.num_events < 2 or right.num_events < 2:
         return None
     (l0, l1), (r0, r1) = event_span(left), event_span(right)

@@ -262,6 +262,13 @@ def test_stereo_makes_speed_and_depth_metric(method):
         StereoEgomotionSolver(CAM, right_cam, right, depth_method="sgm")
     with pytest.raises(ValueError, match="max_disparity_px"):
         StereoEgomotionSolver(CAM, right_cam, right, max_disparity_px=SHAPE[1])
+    for bad in (5.7, True, "8"):  # (5.7 was taken as 5)
+        with pytest.raises(ValueError, match=r"max_disparity_px must be a whole number in \[2, "):
+            StereoEgomotionSolver(CAM, right_cam, right, max_disparity_px=bad)
+    for bad in (np.nan, -1.0, np.inf):  # (NaN turned the blur off)
+        with pytest.raises(ValueError, match="blur_px must be a finite number >= 0 of pixels"):
+            StereoEgomotionSolver(CAM, right_cam, right, blur_px=bad)
+    assert StereoEgomotionSolver(CAM, right_cam, right, max_disparity_px=np.int64(8)).max_disparity_px == 8
     with pytest.raises(ValueError, match="refine_max_loss_increase"):
         StereoEgomotionSolver(CAM, right_cam, right, refine_max_loss_increase=-0.1)
 

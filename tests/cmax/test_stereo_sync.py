@@ -58,6 +58,15 @@ def test_a_whole_bin_shift_of_the_same_stream_correlates_exactly(tmp_path):
         assert est.segments == 1 and est.correlations.shape == (301,)
 
 
+def test_max_lag_must_be_finite_and_positive(tmp_path):
+    counts = np.random.default_rng(0).poisson(_rate_profile(1, 3.0))
+    path = _pair(tmp_path, "lag", _events(counts, 2), _events(counts, 2))
+    with MvsecData(path, "left") as left, MvsecData(path, "right") as right:
+        for bad in (np.inf, 0.0, -1.0, np.nan):  # (inf was round()'s bare OverflowError)
+            with pytest.raises(ValueError, match=r"max_lag_s must be a finite number > 0 of seconds"):
+                estimate_stereo_offset(left, right, max_lag_s=bad)
+
+
 def test_independent_poisson_streams_of_one_rate_give_the_offset(tmp_path):
     profile = _rate_profile(3, 12.0)  # long enough for several stretches
     rng = np.random.default_rng(4)
