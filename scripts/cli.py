@@ -981,8 +981,10 @@ def _event_file_windows(args, by_count, by_time, at):
         spans = read_window_spans(args.windows)
         windows = at(spans.seconds())
         if all(w.e1 <= w.e0 for w in as_windows(windows)):  # (every window would be flagged too_few_events)
-            raise CliError(f"--windows {args.windows}: none of its {len(spans)} windows ({spans.from_us.min()} to "
-                           f"{spans.to_us.max()} us) holds an event of {args.events}: are the two on one clock (DSEC: "
+            span = f"({spans.from_us.min()} to {spans.to_us.max()} us)"
+            which = (f"its one window {span} holds no" if len(spans) == 1
+                     else f"none of its {len(spans)} windows {span} holds an")
+            raise CliError(f"--windows {args.windows}: {which} event of {args.events}: are the two on one clock (DSEC: "
                            "the events' t plus t_offset, microseconds)?")
         return windows, {"windowing": "list", "windows_file": str(Path(args.windows).resolve())}
     window_ms = 30.0 if args.window_ms is None else float(args.window_ms)
@@ -998,8 +1000,10 @@ def _frame_windows(data: MvsecData, path, camera: str, dt: int, step: int = 1) -
     n = data.num_events
     if n and all(w[3] <= w[2] for w in windows):  # (every window would be flagged too_few_events)
         first, last = float(data.events(0, 1).t[0]), float(data.events(n - 1, n).t[0])
-        raise CliError(f"{path}: none of its {len(windows)} frame windows (davis/{camera}/image_raw_ts, "
-                       f"{windows[0][0]:.3f} to {windows[-1][1]:.3f} s) holds an event (davis/{camera}/events: "
+        span = f"(davis/{camera}/image_raw_ts, {windows[0][0]:.3f} to {windows[-1][1]:.3f} s)"
+        which = (f"its one frame window {span} holds no" if len(windows) == 1
+                 else f"none of its {len(windows)} frame windows {span} holds an")
+        raise CliError(f"{path}: {which} event (davis/{camera}/events: "
                        f"{n} from {first:.3f} to {last:.3f} s): the frame times and the event times are on "
                        "different clocks or in different units")
     return windows

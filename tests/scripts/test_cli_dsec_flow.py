@@ -99,7 +99,7 @@ def test_windows_option_on_an_npz_and_refusals(seq, tmp_path, capsys):
     far = tmp_path / "far.txt"
     far.write_text("1000, 2000\n")
     rc, _, err = _solve(capsys, npz, "--windows", far, "--out", tmp_path / "f.h5")
-    assert rc == 2 and "none of its 1 windows (1000 to 2000 us) holds an event" in err, err
+    assert rc == 2 and "its one window (1000 to 2000 us) holds no event" in err, err
     sim, d, size = seq
     rc, _, err = _solve(capsys, sim["data"], "--windows", stamps, "--out", tmp_path / "m.h5")
     assert rc == 2 and "--windows applies to event files" in err, err
