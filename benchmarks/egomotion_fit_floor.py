@@ -79,10 +79,11 @@ def main(argv=None) -> int:
         flows = {"GT flow": (disp, has & valid)}
         if pred is not None:
             flows["result flow"] = (pred.flow_px_per_s[k] * (t1 - t0), has)
-            v, w = pred.extras.get("linear_velocity"), pred.extras.get("angular_velocity_rad_per_s")
-            if v is not None and w is not None and np.all(np.isfinite(v[k])) and np.linalg.norm(v[k]) > 0:
+            # (not named w: that is the sensor's width, read by every later window)
+            lin, ang = pred.extras.get("linear_velocity"), pred.extras.get("angular_velocity_rad_per_s")
+            if lin is not None and ang is not None and np.all(np.isfinite(lin[k])) and np.linalg.norm(lin[k]) > 0:
                 # the window's translation, as cmax evaluate reads the velocities (cmax.se3)
-                step = twist_to_pose(np.asarray(w[k], np.float64), np.asarray(v[k], np.float64), t1 - t0)[1]
+                step = twist_to_pose(np.asarray(ang[k], np.float64), np.asarray(lin[k], np.float64), t1 - t0)[1]
                 angles["result velocity"].append(arpe_deg(step, t_gt))
         for name, (flow, mask) in flows.items():
             yy, xx = np.nonzero(mask)
