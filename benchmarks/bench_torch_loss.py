@@ -10,11 +10,12 @@ Inputs: 8 windows of 30,000 events from the bundled real DAVIS346 recording (win
 events apart, so they overlap; each gets its own seeded +-0.5 px dither) with a seeded per-event flow
 of (4, -3) px per window plus N(0, 1) px noise; refs tau = 0 and 1, normalised, eps 1e-9. Two image
 sizes: the full 346 x 260 sensor and the network's 256 x 256 central crop (the crop's windows take
-30,000 events inside it). Loss values and gradients of both backends are checked equal (relative
-1e-9) before timing.
+30,000 events inside it). Loss values and gradients of both backends on float64 inputs are checked equal
+(relative 1e-9) before timing.
 
 One call = build the loss with ``u, v`` requiring grad (float64 and float32 inputs as the network gives
-them), ``loss.backward()``. Figures: wall-clock ms per call, median of rounds (the 2-core machine is
+them), ``loss.backward()``. The last column is the relative difference of the two backends' loss value and
+gradient on that row's dtype. Figures: wall-clock ms per call, median of rounds (the 2-core machine is
 shared: wall time is noisy; the ratio of the same run is the robust figure), and for one thread also
 process CPU time.
 """
@@ -33,7 +34,7 @@ from cmax.loss_kernels import polarity_channel
 from learned.ops import batched_timestamp_loss_op, offsets_from_sizes
 from learned.torch_loss import timestamp_loss_torch
 
-__all__ = ["batch_input", "main"]
+__all__ = ["batch_input", "differences", "main"]
 
 BATCH = 8
 N = 30_000
@@ -99,12 +100,15 @@ def _wall(run, rounds: int, sync=None) -> float:
     return statistics.median(times)
 
 
-def _check(arrays, offs, shape):
-    (ln, un, vn), (lt, ut, vt) = (_call(f, arrays, offs, shape, torch.float64)() for f in (_numba, _torch))
+def differences(arrays, offs, shape, dtype=torch.float64) -> tuple[float, float]:
+    """Relative differences (loss value, largest gradient entry) of the numba op and the torch twin on the
+    inputs in ``dtype``; for float64 they must agree to 1e-9 (AssertionError otherwise), float32's are
+    reported as they are (each backend rounds on its own)."""
+    (ln, un, vn), (lt, ut, vt) = (_call(f, arrays, offs, shape, dtype)() for f in (_numba, _torch))
     dval = abs(ln.item() - lt.item()) / abs(ln.item())
-    g_n = torch.cat([un, vn])
-    dgrad = float((torch.cat([ut, vt]) - g_n).abs().max() / g_n.abs().max())
-    if not (dval <= 1e-9 and dgrad <= 1e-9):
+    g_n = torch.cat([un, vn]).double()
+    dgrad = float((torch.cat([ut, vt]).double() - g_n).abs().max() / g_n.abs().max())
+    if dtype == torch.float64 and not (dval <= 1e-9 and dgrad <= 1e-9):
         raise AssertionError(f"numba and torch disagree: value {dval:.2e}, gradient {dgrad:.2e}")
     return dval, dgrad
 
@@ -118,8 +122,8 @@ def main() -> None:
     rows = []
     for shape in (_timing.SENSOR, CROP):
         arrays, offs = batch_input(shape)
-        dval, dgrad = _check(arrays, offs, shape)
         for dtype in (torch.float64, torch.float32):
+            dval, dgrad = differences(arrays, offs, shape, dtype)
             run_n = _call(_numba, arrays, offs, shape, dtype)
             run_t = _call(_torch, arrays, offs, shape, dtype)
             cpu_n = _timing.cpu_time(run_n, rounds=rounds, min_round_s=0.1).median_s
