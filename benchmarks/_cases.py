@@ -15,7 +15,7 @@ from pathlib import Path
 from eval.simulator import simulate
 from scripts.cli import main as cli
 
-__all__ = ["add_variant_options", "sequence", "sequence_name", "solve_and_evaluate", "variant"]
+__all__ = ["add_variant_options", "parse_cases", "sequence", "sequence_name", "solve_and_evaluate", "variant"]
 
 
 def add_variant_options(p: argparse.ArgumentParser) -> None:
@@ -77,6 +77,21 @@ def variant(args) -> tuple[list, str]:
     suffix = ((f"_mwe{args.min_window_events}" if args.min_window_events else "")
               + (f"_sv{smooth:g}" if smooth is not None else "") + gyro_tag + (f"_{args.tag}" if args.tag else ""))
     return solve_args, suffix
+
+
+def parse_cases(cases) -> list[tuple[str, int]]:
+    """``[(scene, dt), ...]`` of ``--cases SCENE:DT ...``; SystemExit naming the first that is not a scene of
+    ``cmax simulate --list`` and a DT of 1 or 4 (checked before anything is simulated or printed)."""
+    from eval.simulator import list_scenes
+
+    out = []
+    for case in cases:
+        scene, sep, dt = case.partition(":")
+        if not sep or dt not in ("1", "4") or scene not in list_scenes():
+            raise SystemExit(f"--cases: {case!r} is not SCENE:DT with SCENE one of {', '.join(list_scenes())} "
+                             "and DT 1 or 4")
+        out.append((scene, int(dt)))
+    return out
 
 
 def sequence_name(scene: str, seed: int, lens: str = "pinhole", imu_noise: str = "ideal", imu_gyro_bias=None) -> str:

@@ -34,7 +34,7 @@ import argparse
 from pathlib import Path
 
 import numpy as np
-from _cases import add_variant_options, sequence, sequence_name, solve_and_evaluate, variant
+from _cases import add_variant_options, parse_cases, sequence, sequence_name, solve_and_evaluate, variant
 
 from cmax.mvsec import MvsecData
 from cmax.result_file import read_result
@@ -73,12 +73,7 @@ def main(argv=None) -> int:
     if args.smooth_velocity is not None and args.method == "rotation":
         raise SystemExit("--smooth-velocity applies to --method egomotion|stereo-egomotion (no linear velocity)")
     extra, tag = variant(args)
-    cases = []
-    for case in args.cases:
-        scene, sep, dt = case.partition(":")
-        if not sep or dt not in ("1", "4"):
-            raise SystemExit(f"--cases: {case!r} is not SCENE:DT with DT 1 or 4")
-        cases.append((scene, int(dt)))
+    cases = parse_cases(args.cases)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     solve_args = ["--method", args.method, "--frame-step", FRAME_STEP, *extra]

@@ -39,7 +39,7 @@ import argparse
 from pathlib import Path
 
 import numpy as np
-from _cases import add_variant_options, sequence, sequence_name, solve_and_evaluate, variant
+from _cases import add_variant_options, parse_cases, sequence, sequence_name, solve_and_evaluate, variant
 
 from cmax.mvsec import MvsecData
 from cmax.result_file import read_result
@@ -87,6 +87,7 @@ def main(argv=None) -> int:
     add_variant_options(p)
     args = p.parse_args(argv)
     extra, tag = variant(args)
+    cases = parse_cases(args.cases)
     methods = list(dict.fromkeys(args.methods))
     if args.smooth_refine and (args.smooth_velocity is None or "matching" not in methods):
         raise SystemExit("--smooth-refine needs --smooth-velocity and the matching method")
@@ -115,9 +116,7 @@ def main(argv=None) -> int:
             + [f"{m}: s/window" for m in methods])
     print("| case | mean GT depth < 10 m | 10 % bar | " + " | ".join(cols) + " |")
     print("|" + "---|" * (3 + 3 * len(methods)))
-    for case in args.cases:
-        scene, dt = case.split(":")
-        dt = int(dt)
+    for scene, dt in cases:
         name = sequence_name(scene, args.seed, args.lens, args.imu_noise, args.imu_gyro_bias)
         data, gt, calib = sequence(out, scene, args.seed, args.duration, args.lens, args.imu_noise, args.imu_gyro_bias)
         errors, arpes, arres, secs, frames = [], [], [], [], []

@@ -64,6 +64,7 @@ def test_rotation_has_no_arpe(folder, capsys):
 
 @pytest.mark.parametrize(("argv", "message"), [
     (["--cases", "indoor_flying:2"], "is not SCENE:DT"),
+    (["--cases", "indoorflying:4"], "'indoorflying:4' is not SCENE:DT with SCENE one of indoor_flying, "),
     (["--min-window-events", "-1"], "--min-window-events must be >= 0"),
     (["--tag", "a/b"], "--tag must be"),
     (["--gyro", "--gyro-bias", "0.1", "0.2"], "--gyro-bias takes WX WY WZ"),

@@ -73,3 +73,12 @@ def test_fisheye_case_is_rectified_and_its_mean_depth_raw(tmp_path, capsys):
     mean = mean_gt_depth(sim["data"], sim["gt"], 4, 4, ok)
     assert mean == pytest.approx(sum(vals) / len(vals), rel=1e-6)
     assert f"| {mean:.2f} m |" in row
+
+
+@pytest.mark.parametrize("case", ["indoor_flying", "indoor_flying:2", "indoorflying:4"])
+def test_a_bad_case_is_named_before_anything_runs(tmp_path, capsys, case):
+    """``--cases indoor_flying`` stopped on a ValueError traceback, an unknown scene on the simulator's after
+    printing the header, and DT 2 simulated the sequence before cmax solve refused it."""
+    with pytest.raises(SystemExit, match=f"--cases: '{case}' is not SCENE:DT"):
+        main(["--out", str(tmp_path), "--cases", "outdoor_driving:4", case])
+    assert capsys.readouterr().out == "" and list(tmp_path.iterdir()) == []
