@@ -332,13 +332,23 @@ def _to_uint8(L: np.ndarray) -> np.ndarray:
     return np.clip(np.round(255.0 * np.exp(L)), 0, 255).astype(np.uint8)
 
 
+def _checked_duration(duration_s, config: SimConfig) -> float:
+    """``duration_s`` as a float: ValueError unless it is a finite number > 0 (not a bool) that outlasts
+    ``config.still_start_s`` (a camera still for the whole sequence never moves: no motion to measure)."""
+    if (isinstance(duration_s, bool) or not isinstance(duration_s, (int, float, np.integer, np.floating))
+            or not np.isfinite(duration_s) or duration_s <= 0):
+        raise ValueError(f"duration_s must be a finite number > 0, got {duration_s!r}")
+    if config.still_start_s >= duration_s:
+        raise ValueError(f"SimConfig.still_start_s ({config.still_start_s:g} s) must be shorter than duration_s "
+                         f"({float(duration_s):g} s): the camera would never move")
+    return float(duration_s)
+
+
 def run_simulation(scene: str, duration_s: float = 4.0, seed: int = 0,
                    config: SimConfig | None = None) -> SimResult:
     """Simulate ``duration_s`` seconds of ``scene`` in memory (see the module doc for the timeline)."""
     config = config or SimConfig()
-    if not (isinstance(duration_s, (int, float)) and np.isfinite(duration_s) and duration_s > 0):
-        raise ValueError(f"duration_s must be a finite number > 0, got {duration_s!r}")
-    duration_s = float(duration_s)
+    duration_s = _checked_duration(duration_s, config)
     sc, traj = build_scene(scene, duration_s, seed, config)
     rngs = _rngs(seed)
     rig = config.rig

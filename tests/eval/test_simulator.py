@@ -520,6 +520,21 @@ def test_a_sequence_the_disk_cannot_hold_is_refused_before_hdf5_starts(tmp_path,
     assert e.value.errno == errno.ENOSPC and list((tmp_path / "out").iterdir()) == []
 
 
+def test_a_still_start_as_long_as_the_sequence_is_refused(tmp_path):
+    """``SimConfig.still_start_s`` at or past the duration gave a sequence whose camera never moved (noise
+    events only); ``cmax simulate --still-start`` refused it, the library did not."""
+    cfg = SimConfig(camera_scale=0.2, progress=False, still_start_s=0.2)
+    for duration in (0.2, 0.1):
+        with pytest.raises(ValueError, match=r"SimConfig.still_start_s \(0.2 s\) must be shorter than duration_s "
+                                             rf"\({duration:g} s\): the camera would never move"):
+            run_simulation("indoor_flying", duration, seed=0, config=cfg)
+        with pytest.raises(ValueError, match="still_start_s"):
+            simulate("indoor_flying", tmp_path / "out", duration_s=duration, seed=0, config=cfg)
+    assert not (tmp_path / "out").exists()
+    with pytest.raises(ValueError, match="duration_s must be a finite number > 0, got True"):
+        run_simulation("indoor_flying", True, seed=0, config=cfg)
+
+
 def test_a_camera_too_small_to_use_is_refused_by_simconfig_and_the_cli(tmp_path, capsys):
     """camera_scale 0.001 gave a 2 x 2 camera and wrote a sequence of no events: a camera needs 16 px on a
     side (the solvers' default patch), in SimConfig and in ``cmax simulate --camera-scale`` alike."""
