@@ -344,6 +344,16 @@ def _checked_duration(duration_s, config: SimConfig) -> float:
     return float(duration_s)
 
 
+def _fixed_output_bytes(duration_s: float, config: SimConfig) -> int:
+    """Bytes of the arrays of a simulation whose size the duration fixes, as :func:`write_result` counts them
+    (uncompressed): the frames and the GT (depth, flow, pose, raw depth with a lens); the events come on top."""
+    H, W = config.camera.shape
+    n_frames = int(np.floor(duration_s * config.frame_rate_hz + 1e-9)) + 1
+    n_gt = int(np.floor(duration_s * config.gt_rate_hz + 1e-9)) + 1
+    per_gt = H * W * (4 + 2 * 8 + (4 if config.lens != "pinhole" else 0)) + 16 * 8
+    return n_frames * H * W * (2 if config.right_frames else 1) + n_gt * per_gt
+
+
 def run_simulation(scene: str, duration_s: float = 4.0, seed: int = 0,
                    config: SimConfig | None = None) -> SimResult:
     """Simulate ``duration_s`` seconds of ``scene`` in memory (see the module doc for the timeline)."""
@@ -758,6 +768,15 @@ def simulate(scene: str, out_dir, name: str | None = None, duration_s: float = 4
     name = name or f"sim_{scene}_s{seed}"
     if not name or os.sep in name or name.startswith("."):
         raise ValueError(f"invalid sequence name {name!r}")
+    if scene not in SCENES:
+        raise ValueError(f"unknown scene {scene!r}; choose one of {list_scenes()}")
+    duration_s = _checked_duration(duration_s, config)
+    from cmax.atomic import require_free
+
+    # the frames and GT alone (their size is the duration's) are checked before the simulation, which may take
+    # hours, so that a sequence the disk cannot hold is refused at once; write_result checks all of it
+    require_free(Path(out_dir) / name, _fixed_output_bytes(duration_s, config),
+                 "the simulated sequence's frames and GT (uncompressed; its events come on top)")
     result = run_simulation(scene, duration_s, seed, config)
     empty = [side for side, ev in result.events.items() if ev.shape[0] == 0]
     if empty:  # (a sequence whose every window cmax solve would flag too_few_events)

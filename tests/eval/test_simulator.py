@@ -3,6 +3,7 @@ determinism, MVSEC round trip and the 120 Hz flashing light."""
 
 from __future__ import annotations
 
+import importlib
 import os
 from dataclasses import replace
 from pathlib import Path
@@ -513,11 +514,42 @@ def test_a_sequence_the_disk_cannot_hold_is_refused_before_hdf5_starts(tmp_path,
 
     real = shutil.disk_usage
     monkeypatch.setattr(cmax.atomic.shutil, "disk_usage", lambda p: real(p)._replace(free=1000))
-    message = r"sim: the simulated sequence \(uncompressed\) needs up to .* GB, but its disk has 1e-06 GB"
+    message = r"sim: the simulated sequence.* \(uncompressed.*\) needs up to .* GB, but its disk has 1e-06 GB"
     with pytest.raises(OSError, match=message) as e:
         simulate("indoor_flying", tmp_path / "out", duration_s=0.05, seed=0, progress=False, camera_scale=0.25,
                  name="sim")
-    assert e.value.errno == errno.ENOSPC and list((tmp_path / "out").iterdir()) == []
+    assert e.value.errno == errno.ENOSPC and not (tmp_path / "out").exists()
+
+
+def test_a_sequence_too_large_for_the_disk_is_refused_before_it_is_simulated(tmp_path, monkeypatch):
+    """The disk was checked only once the simulation was done: ``cmax simulate --duration 3600`` (150 GB of frames
+    and GT at full scale) would have simulated for hours before being refused. The frames and GT, whose size the
+    duration fixes, are checked first."""
+    import errno
+    import shutil
+
+    import cmax.atomic
+    sim = importlib.import_module("eval.simulator.simulate")  # (the package's name simulate is the function)
+
+    cfg = SimConfig(progress=False)
+    assert sim._fixed_output_bytes(3600.0, cfg) > 100e9
+    real = shutil.disk_usage
+    monkeypatch.setattr(cmax.atomic.shutil, "disk_usage", lambda p: real(p)._replace(free=10**9))
+
+    def run_simulation(*args, **kwargs):
+        raise AssertionError("simulated before the disk check")
+
+    monkeypatch.setattr(sim, "run_simulation", run_simulation)
+    with pytest.raises(OSError, match=r"sim: the simulated sequence's frames and GT \(uncompressed; its events come "
+                                      r"on top\) needs up to 150 GB, but its disk has 1 GB free") as e:
+        simulate("indoor_flying", tmp_path / "out", duration_s=3600.0, seed=0, config=cfg, name="sim")
+    assert e.value.errno == errno.ENOSPC and not (tmp_path / "out").exists()
+    # what it counts is what write_result counts for those arrays
+    monkeypatch.undo()
+    small = SimConfig(camera_scale=0.2, progress=False, lens="mvsec")
+    r = sim.run_simulation("indoor_flying", 0.1, seed=0, config=small)
+    arrays = [*r.frames.values(), r.depth, r.flow_dist, r.pose, r.depth_raw]
+    assert sim._fixed_output_bytes(0.1, small) == sum(a.nbytes for a in arrays)
 
 
 def test_a_still_start_as_long_as_the_sequence_is_refused(tmp_path):
