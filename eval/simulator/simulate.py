@@ -666,13 +666,15 @@ def write_result(result: SimResult, out_dir, name: str) -> dict:
     from cmax.atomic import fsync_path, remove_stale_temps, require_free, temp_prefix
 
     final = Path(out_dir)
-    final.mkdir(parents=True, exist_ok=True)
-    remove_stale_temps(final)  # of killed runs (``.NAME.PID.*.tmp`` of processes that no longer run)
+    if final.is_dir():
+        remove_stale_temps(final)  # of killed runs (``.NAME.PID.*.tmp`` of processes that no longer run)
     # every array as written, uncompressed (the frames and GT are written lzf-compressed: an upper bound);
-    # HDF5 can crash the process on a full disk, so it is checked first
+    # HDF5 can crash the process on a full disk, so it is checked first (before out_dir is made: a refused
+    # write leaves no new, empty folder)
     arrays = [*result.events.values(), *result.frames.values(), result.depth, result.flow_dist, result.pose,
               *([] if result.depth_raw is None else [result.depth_raw])]
     require_free(final / name, sum(int(np.asarray(a).nbytes) for a in arrays), "the simulated sequence (uncompressed)")
+    final.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=temp_prefix(name), suffix=".tmp", dir=final))
     try:
         paths = _write_result_files(result, tmp, name)

@@ -521,6 +521,25 @@ def test_a_sequence_the_disk_cannot_hold_is_refused_before_hdf5_starts(tmp_path,
     assert e.value.errno == errno.ENOSPC and not (tmp_path / "out").exists()
 
 
+def test_a_refused_write_leaves_no_new_folder(tmp_path, monkeypatch):
+    """The output folder was made before the disk check, so a sequence refused for the disk left an empty new
+    folder (and its parents) behind."""
+    import errno
+    import shutil
+
+    import cmax.atomic
+    sim = importlib.import_module("eval.simulator.simulate")  # (the package's name simulate is the function)
+
+    real = shutil.disk_usage
+    cfg = SimConfig(camera_scale=0.25, progress=False)
+    # room for the frames and GT (the check before the simulation), not for the events on top
+    free = sim._fixed_output_bytes(0.05, cfg) + 1
+    monkeypatch.setattr(cmax.atomic.shutil, "disk_usage", lambda p: real(p)._replace(free=free))
+    with pytest.raises(OSError, match=r"sim: the simulated sequence \(uncompressed\) needs up to") as e:
+        simulate("indoor_flying", tmp_path / "new" / "out", duration_s=0.05, seed=0, config=cfg, name="sim")
+    assert e.value.errno == errno.ENOSPC and list(tmp_path.iterdir()) == []
+
+
 def test_a_sequence_too_large_for_the_disk_is_refused_before_it_is_simulated(tmp_path, monkeypatch):
     """The disk was checked only once the simulation was done: ``cmax simulate --duration 3600`` (150 GB of frames
     and GT at full scale) would have simulated for hours before being refused. The frames and GT, whose size the
