@@ -180,7 +180,7 @@ class SimConfig:
                     "max_px_per_step", "chunk_s", "frame_rate_hz", "gt_rate_hz", "flash_hz"]
         for name in positive:
             v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
                 raise ValueError(f"SimConfig.{name} must be a finite number > 0, got {v!r}")
         small = camera_scale_error(self.camera_scale)
         if small:
@@ -191,7 +191,7 @@ class SimConfig:
                   "gyro_noise_density", "gyro_random_walk", "accel_noise_density", "accel_random_walk"]
         for name in nonneg:
             v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
                 raise ValueError(f"SimConfig.{name} must be a finite number >= 0, got {v!r}")
         bias = self.gyro_bias_rad_per_s
         if (isinstance(bias, (str, bytes)) or np.shape(bias) != (3,)
@@ -203,11 +203,11 @@ class SimConfig:
             raise ValueError("SimConfig.hot_pixel_fraction must be <= 1")
         if self.max_log_per_step is not None and not (self.max_log_per_step > 0):
             raise ValueError("SimConfig.max_log_per_step must be > 0 or None")
-        if int(self.max_steps_per_chunk) < 1:
-            raise ValueError("SimConfig.max_steps_per_chunk must be >= 1")
-        if int(self.num_lamps) < 1:
-            raise ValueError("SimConfig.num_lamps must be >= 1")
-        if self.lens not in LENSES:
+        for name in ("max_steps_per_chunk", "num_lamps"):  # (int() made 2.5 steps 2 and 0.5 lamps an error)
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                raise ValueError(f"SimConfig.{name} must be an integer >= 1, got {v!r}")
+        if not isinstance(self.lens, str) or self.lens not in LENSES:
             raise ValueError(f"SimConfig.lens must be one of {sorted(LENSES)}, got {self.lens!r}")
         if not np.isfinite(self.t_start_s) or abs(self.t_start_s) > 1e8:
             raise ValueError("SimConfig.t_start_s must be finite and |t| <= 1e8 s (float64 microseconds)")

@@ -651,3 +651,20 @@ def test_the_written_sequence_is_flushed_to_the_disk(tmp_path, monkeypatch):
     for path in (paths["data"], paths["gt"], paths["camchain"], *paths["rectification_maps"], paths["calib_dir"]):
         assert inode(path) in flushed, path
     assert (inode(out), True) in synced  # the folder, once the three are in it
+
+
+@pytest.mark.parametrize(("field", "value", "message"), [
+    ("max_steps_per_chunk", 2.5, r"SimConfig.max_steps_per_chunk must be an integer >= 1, got 2.5"),
+    ("num_lamps", 1.9, r"SimConfig.num_lamps must be an integer >= 1, got 1.9"),
+    ("num_lamps", 0, r"SimConfig.num_lamps must be an integer >= 1, got 0"),
+    ("num_lamps", True, r"SimConfig.num_lamps must be an integer >= 1, got True"),
+    ("camera_scale", True, r"SimConfig.camera_scale must be a finite number > 0, got True"),
+    ("noise_rate_hz", False, r"SimConfig.noise_rate_hz must be a finite number >= 0, got False"),
+    ("lens", ["mvsec"], r"SimConfig.lens must be one of \['mvsec', 'pinhole'\], got \['mvsec'\]"),
+])
+def test_simconfig_names_a_value_of_the_wrong_kind(field, value, message):
+    """``int()`` made 2.5 render steps 2 and 1.9 lamps 1 without a word, a bool passed as a number (True: a
+    scale of 1) and a list as the lens stopped on a TypeError (unhashable) that named no field."""
+    with pytest.raises(ValueError, match=message):
+        SimConfig(**{field: value})
+    assert SimConfig(max_steps_per_chunk=np.int64(8), num_lamps=2).num_lamps == 2
