@@ -9,13 +9,16 @@ import contextlib
 import io
 import json
 import re
+import sys
 import time
 from pathlib import Path
 
+from cmax.atomic import write_text_atomic
 from eval.simulator import simulate
 from scripts.cli import main as cli
 
-__all__ = ["add_variant_options", "parse_cases", "sequence", "sequence_name", "solve_and_evaluate", "variant"]
+__all__ = ["add_variant_options", "parse_cases", "sequence", "sequence_name", "sequence_settings", "solve_and_evaluate",
+           "variant"]
 
 
 def add_variant_options(p: argparse.ArgumentParser) -> None:
@@ -102,20 +105,88 @@ def sequence_name(scene: str, seed: int, lens: str = "pinhole", imu_noise: str =
             + ("" if imu_gyro_bias is None else "_gb" + "".join(f"_{float(b):g}" for b in imu_gyro_bias)))
 
 
+def sequence_settings(scene: str, seed: int, duration_s: float, lens: str = "pinhole", imu_noise: str = "ideal",
+                      imu_gyro_bias=None) -> tuple[dict, dict]:
+    """(the keyword arguments :func:`sequence` gives ``simulate``, the record of them it keeps beside the
+    sequence: ``scene``, ``seed``, ``duration_s`` and every field of the resulting :class:`SimConfig` but
+    ``progress``, as JSON reads them back)."""
+    from dataclasses import asdict
+
+    from eval.simulator import SimConfig
+    from eval.simulator.simulate import IMU_NOISE_PRESETS
+
+    imu = dict(IMU_NOISE_PRESETS[imu_noise])
+    if imu_gyro_bias is not None:
+        imu["gyro_bias_rad_per_s"] = tuple(float(b) for b in imu_gyro_bias)
+    kwargs = {"duration_s": duration_s, "seed": seed, "progress": False, "lens": lens, **imu}
+    config = asdict(SimConfig(**{k: v for k, v in kwargs.items() if k not in ("duration_s", "seed")}))
+    del config["progress"]
+    record = {"scene": scene, "seed": seed, "duration_s": duration_s, "config": config}
+    return kwargs, json.loads(json.dumps(record))
+
+
 def sequence(out: Path, scene: str, seed: int, duration_s: float, lens: str = "pinhole", imu_noise: str = "ideal",
              imu_gyro_bias=None) -> tuple[str, str, str]:
     """(data, GT, calibration folder) of :func:`sequence_name` in ``out`` (both cameras, full DAVIS 346
     resolution, ``lens``, the IMU of ``cmax simulate --imu-noise imu_noise --imu-gyro-bias imu_gyro_bias``),
-    simulated first when ``out`` does not hold it yet."""
-    from eval.simulator.simulate import IMU_NOISE_PRESETS
+    simulated when ``out`` does not hold it yet.
 
+    After a simulation its settings (:func:`sequence_settings`) are written beside it, atomically, as
+    ``NAME_simulation.json``; a sequence is reused only when its three outputs are there and that record
+    equals the settings asked for now. Otherwise (another ``duration_s``, lens or IMU, a simulator whose
+    defaults changed, a sequence made before the record existed, an interrupted run) it is simulated again
+    under its name, replacing the earlier one, with a line on stderr that says why: the simulation is
+    seeded, so the same settings give the same sequence, and a folder never yields figures of a sequence
+    other than the one asked for."""
     name = sequence_name(scene, seed, lens, imu_noise, imu_gyro_bias)
-    if not (out / f"{name}_data.hdf5").exists():
-        imu = dict(IMU_NOISE_PRESETS[imu_noise])
-        if imu_gyro_bias is not None:
-            imu["gyro_bias_rad_per_s"] = tuple(float(b) for b in imu_gyro_bias)
-        simulate(scene, out, name=name, duration_s=duration_s, seed=seed, progress=False, lens=lens, **imu)
-    return tuple(str(out / f"{name}_{k}") for k in ("data.hdf5", "gt.hdf5", "calib"))
+    paths = tuple(out / f"{name}_{k}" for k in ("data.hdf5", "gt.hdf5", "calib"))
+    kwargs, want = sequence_settings(scene, seed, duration_s, lens, imu_noise, imu_gyro_bias)
+    record = out / f"{name}_simulation.json"
+    why = _stale(record, want, paths)
+    if why:
+        if why != "new":
+            print(f"simulating {out / name} again: {why}", file=sys.stderr, flush=True)
+        # the record goes first, so that a simulation cut short leaves none to vouch for what it replaced
+        record.unlink(missing_ok=True)
+        simulate(scene, out, name=name, **kwargs)
+        write_text_atomic(record, json.dumps(want, indent=1) + "\n")
+    return tuple(str(p) for p in paths)
+
+
+def _stale(record: Path, want: dict, paths) -> str | None:
+    """Why the sequence of ``paths`` cannot be reused for the settings ``want`` ("new" where none of it is
+    there), or None."""
+    if not any(p.exists() for p in (*paths, record)):
+        return "new"
+    missing = [p.name for p in paths if not p.exists()]
+    if missing:
+        return f"{', '.join(missing)} missing"
+    try:
+        have = json.loads(record.read_text())
+    except FileNotFoundError:
+        return f"{record.name} missing (a sequence made before its settings were recorded, or cut short)"
+    except (OSError, ValueError) as e:
+        return f"{record.name} unreadable ({e})"
+    if not isinstance(have, dict):
+        return f"{record.name} holds no settings"
+    flat_have, flat_want = _flat(have), _flat(want)
+    differ = [f"{k}={flat_have.get(k, '(none)')!r}, asked {flat_want.get(k, '(none)')!r}"
+              for k in sorted(set(flat_have) | set(flat_want)) if flat_have.get(k, _NONE) != flat_want.get(k, _NONE)]
+    return ("made with " + "; ".join(differ)) if differ else None
+
+
+_NONE = object()
+
+
+def _flat(record: dict) -> dict:
+    """``record`` with its ``config`` fields brought up a level (``config.lens``, ...)."""
+    config = record.get("config")
+    out = {k: v for k, v in record.items() if k != "config"}
+    if isinstance(config, dict):
+        out |= {f"config.{k}": v for k, v in config.items()}
+    elif config is not None:
+        out["config"] = config
+    return out
 
 
 def solve_and_evaluate(data: str, gt: str, pred: Path, dt: int, solve_args,

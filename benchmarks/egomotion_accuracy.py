@@ -9,8 +9,10 @@ Usage::
         [--imu-noise ideal|mpu6150] [--imu-gyro-bias WX WY WZ]
 
 For each seed and case ``SCENE:DT`` it simulates ``SCENE`` (``cmax simulate``, both cameras, full DAVIS 346
-resolution, ``--duration`` s; reused when ``DIR`` already holds it, under the names that
-``stereo_depth.py`` uses too), solves every 4th window of ``DT`` frames with ``cmax solve --method M``
+resolution, ``--duration`` s; reused when ``DIR`` already holds it, made with the same settings, under
+the names that ``stereo_depth.py`` uses too: the settings are recorded in ``NAME_simulation.json``, and a
+sequence of other settings, or without that record, is simulated again), solves every 4th window of ``DT``
+frames with ``cmax solve --method M``
 (``--set``, ``--min-window-events`` and ``--smooth-velocity`` passed on), scores it with ``cmax evaluate
 --all-windows``, and
 prints one row per case: windows ``ok``, ARPE (deg), ARRE (rad), flow AEE (px; ``nan`` where every

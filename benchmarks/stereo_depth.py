@@ -12,7 +12,8 @@ Usage::
                                       [--imu-noise ideal|mpu6150] [--imu-gyro-bias WX WY WZ]
 
 For each case ``SCENE:DT`` it simulates ``SCENE`` (``cmax simulate``, both cameras, full DAVIS 346
-resolution; reused when ``DIR`` already holds it), solves its windows of ``DT`` frames
+resolution; reused when ``DIR`` already holds it made with the same settings, recorded in
+``NAME_simulation.json``; simulated again otherwise), solves its windows of ``DT`` frames
 (``--frame-step 4``: 16 windows in 2 s) with ``cmax solve --method stereo-egomotion --stereo-depth M``
 for both methods, scores them with ``cmax evaluate --all-windows``, and prints the depth error at 10 m
 over the windows the solve reports ``ok`` or, with matching, ``no_motion_depth`` (the monocular solve calls

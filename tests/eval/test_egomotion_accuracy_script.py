@@ -9,9 +9,10 @@ from pathlib import Path
 import pytest
 
 from cmax.result_file import read_result
-from tests.learned._egodepth_data import small_stereo_sequence
+from tests.learned._egodepth_data import quarter_scale_simulate
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
+import _cases  # noqa: E402
 from egomotion_accuracy import main  # noqa: E402
 
 
@@ -21,15 +22,16 @@ def _rows(text: str, start: str) -> list[list[str]]:
 
 @pytest.fixture(scope="module")
 def folder(tmp_path_factory):
-    # a small quarter-scale drive under the script's own name for it (reused, not simulated again)
-    out = tmp_path_factory.mktemp("ego")
-    assert Path(small_stereo_sequence(out, duration_s=0.5, seed=1)["data"]).name == "sim_outdoor_driving_s1_data.hdf5"
-    return out
+    # the script's own 0.5 s drive at a quarter of the resolution: simulated by the first test, reused by the
+    # others (the same --duration; its settings recorded beside it)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(_cases, "simulate", quarter_scale_simulate)
+        yield tmp_path_factory.mktemp("ego")
 
 
 def test_rows_means_and_settings(folder, capsys):
     assert main(["--out", str(folder), "--seeds", "1", "--cases", "outdoor_driving:4", "outdoor_driving:1",
-                 "--set", "rigid_init=sweep", "--tag", "sweep"]) == 0
+                 "--duration", "0.5", "--set", "rigid_init=sweep", "--tag", "sweep"]) == 0
     out = capsys.readouterr().out
     rows = _rows(out, "| 1 |")
     assert [r[1] for r in rows] == ["outdoor_driving dt = 4", "outdoor_driving dt = 1"]
@@ -51,7 +53,7 @@ def test_rows_means_and_settings(folder, capsys):
 
 def test_rotation_has_no_arpe(folder, capsys):
     assert main(["--out", str(folder), "--seeds", "1", "--cases", "outdoor_driving:4", "outdoor_driving:1",
-                 "--method", "rotation"]) == 0
+                 "--duration", "0.5", "--method", "rotation"]) == 0
     out = capsys.readouterr().out
     row, unscored = _rows(out, "| 1 |")
     m = json.loads((folder / "sim_outdoor_driving_s1_dt4_rotation_eval" / "metrics.json").read_text())
@@ -109,15 +111,62 @@ def test_a_noisy_imu_sequence_is_simulated_with_its_settings(tmp_path, monkeypat
     assert {k: seen[k] for k in IMU_NOISE_PRESETS["ideal"]} == IMU_NOISE_PRESETS["ideal"]
 
 
-def test_fisheye_cases_are_solved_rectified(tmp_path, capsys):
-    """``--lens mvsec``: the case's fisheye sequence under its own name (made here, small, and reused), solved
-    with --rectify, its result beside the pinhole's names."""
-    from eval.simulator import simulate
 
-    simulate("outdoor_driving", tmp_path, name="sim_outdoor_driving_s1_mvsec", duration_s=0.5, seed=1,
-             progress=False, camera_scale=0.25, lens="mvsec")
+def test_a_sequence_is_reused_only_with_the_settings_asked_for(tmp_path, monkeypatch, capsys):
+    """A sequence of the case's name was reused whatever ``--duration`` (lens, IMU, ...) had made it, so the
+    figures could be of another sequence: it is reused only when the settings recorded beside it are the ones
+    asked for, and simulated again (saying why, naming the folder) otherwise, or without the record."""
+    calls = []
+
+    def fake(scene, out, name, **kw):
+        calls.append(kw["duration_s"])
+        for k in ("data.hdf5", "gt.hdf5"):
+            (out / f"{name}_{k}").write_text(str(kw["duration_s"]))
+        (out / f"{name}_calib").mkdir(exist_ok=True)
+
+    monkeypatch.setattr(_cases, "simulate", fake)
+    record = tmp_path / "sim_indoor_flying_s3_simulation.json"
+    _cases.sequence(tmp_path, "indoor_flying", 3, 2.0)
+    assert calls == [2.0] and capsys.readouterr().err == ""
+    saved = json.loads(record.read_text())
+    assert saved["duration_s"] == 2.0 and saved["scene"] == "indoor_flying" and saved["seed"] == 3
+    assert saved["config"]["lens"] == "pinhole" and saved["config"]["still_start_s"] == 0.0
+    _cases.sequence(tmp_path, "indoor_flying", 3, 2.0)  # the same settings: reused
+    assert calls == [2.0]
+    data, _, _ = _cases.sequence(tmp_path, "indoor_flying", 3, 4.0)  # another duration: simulated again
+    assert calls == [2.0, 4.0] and Path(data).read_text() == "4.0"
+    assert json.loads(record.read_text())["duration_s"] == 4.0
+    err = capsys.readouterr().err
+    assert f"simulating {tmp_path / 'sim_indoor_flying_s3'} again" in err and "duration_s=2.0, asked 4.0" in err
+    # a simulator setting that is not an argument of sequence() (here the still start) is compared too
+    saved = json.loads(record.read_text())
+    saved["config"]["still_start_s"] = 0.5
+    record.write_text(json.dumps(saved))
+    _cases.sequence(tmp_path, "indoor_flying", 3, 4.0)
+    assert calls == [2.0, 4.0, 4.0] and "config.still_start_s=0.5, asked 0.0" in capsys.readouterr().err
+    # a sequence made before the record (or whose simulation was cut short): simulated again, not reused
+    record.unlink()
+    _cases.sequence(tmp_path, "indoor_flying", 3, 4.0)
+    assert calls == [2.0, 4.0, 4.0, 4.0] and "simulation.json missing" in capsys.readouterr().err
+    # a re-simulation that fails leaves no record vouching for the earlier sequence
+
+    def failing(scene, out, name, **kw):
+        raise ValueError("no event")
+
+    monkeypatch.setattr(_cases, "simulate", failing)
+    with pytest.raises(ValueError, match="no event"):
+        _cases.sequence(tmp_path, "indoor_flying", 3, 1.0)
+    assert not record.exists()
+    monkeypatch.setattr(_cases, "simulate", fake)
+    _cases.sequence(tmp_path, "indoor_flying", 3, 4.0)
+    assert calls[-1] == 4.0 and len(calls) == 5
+
+def test_fisheye_cases_are_solved_rectified(tmp_path, capsys, monkeypatch):
+    """``--lens mvsec``: the case's fisheye sequence under its own name (simulated small), solved with
+    --rectify, its result beside the pinhole's names."""
+    monkeypatch.setattr(_cases, "simulate", quarter_scale_simulate)
     assert main(["--out", str(tmp_path), "--seeds", "1", "--cases", "outdoor_driving:4", "--method", "rotation",
-                 "--lens", "mvsec"]) == 0
+                 "--duration", "0.5", "--lens", "mvsec"]) == 0
     (row,) = _rows(capsys.readouterr().out, "| 1 |")
     assert row[2] != "0 / 4" and row[4] != "nan"
     res = read_result(tmp_path / "sim_outdoor_driving_s1_mvsec_dt4_rotation.h5", load_flow=False)

@@ -8,18 +8,19 @@ from pathlib import Path
 import pytest
 
 from cmax.result_file import read_result
-from tests.learned._egodepth_data import small_stereo_sequence
+from tests.learned._egodepth_data import quarter_scale_simulate
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
+import _cases  # noqa: E402
 from stereo_depth import main  # noqa: E402
 
 
-def test_table_row_and_min_window_events(tmp_path, capsys):
-    # a small quarter-scale drive, named as the script's own simulations, so that the script reuses it
-    seq = small_stereo_sequence(tmp_path, duration_s=0.5, seed=1)
-    assert Path(seq["data"]).name == "sim_outdoor_driving_s1_data.hdf5"
-    assert main(["--out", str(tmp_path), "--seed", "1", "--cases", "outdoor_driving:4",
+def test_table_row_and_min_window_events(tmp_path, capsys, monkeypatch):
+    # the script's own 0.5 s drive, simulated at a quarter of the resolution
+    monkeypatch.setattr(_cases, "simulate", quarter_scale_simulate)
+    assert main(["--out", str(tmp_path), "--seed", "1", "--cases", "outdoor_driving:4", "--duration", "0.5",
                  "--min-window-events", "3000"]) == 0
+    assert (tmp_path / "sim_outdoor_driving_s1_data.hdf5").is_file()
     rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| outdoor_driving dt = 4")]
     assert len(rows) == 1 and rows[0].count("|") == 10
     for method in ("matching", "scale"):
@@ -29,9 +30,10 @@ def test_table_row_and_min_window_events(tmp_path, capsys):
         main(["--out", str(tmp_path), "--min-window-events", "-1"])
 
 
-def test_methods_set_and_tag(tmp_path, capsys):
-    small_stereo_sequence(tmp_path, duration_s=0.5, seed=1)
-    assert main(["--out", str(tmp_path), "--seed", "1", "--cases", "outdoor_driving:4", "--methods", "matching",
+def test_methods_set_and_tag(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(_cases, "simulate", quarter_scale_simulate)
+    assert main(["--out", str(tmp_path), "--seed", "1", "--cases", "outdoor_driving:4", "--duration", "0.5",
+                 "--methods", "matching",
                  "--set", "rigid_max_iter=(30, 20)", "--tag", "it"]) == 0
     rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| outdoor_driving dt = 4")]
     assert len(rows) == 1 and rows[0].count("|") == 7  # case, mean, bar and one method's three columns
@@ -42,18 +44,16 @@ def test_methods_set_and_tag(tmp_path, capsys):
         main(["--out", str(tmp_path), "--tag", "a b"])
 
 
-def test_fisheye_case_is_rectified_and_its_mean_depth_raw(tmp_path, capsys):
+def test_fisheye_case_is_rectified_and_its_mean_depth_raw(tmp_path, capsys, monkeypatch):
     """``--lens mvsec``: the fisheye sequence solved with --rectify; the GT mean beside the error is taken from
     ``depth_image_raw``, the grid of the events (and of what cmax evaluate scores)."""
     from cmax.mvsec import MvsecData
     from eval.metrics import event_count_image
     from eval.mvsec_gt import MvsecGT
-    from eval.simulator import simulate
-
-    sim = simulate("outdoor_driving", tmp_path, name="sim_outdoor_driving_s1_mvsec", duration_s=0.5, seed=1,
-                   progress=False, camera_scale=0.25, lens="mvsec")
+    monkeypatch.setattr(_cases, "simulate", quarter_scale_simulate)
     assert main(["--out", str(tmp_path), "--seed", "1", "--cases", "outdoor_driving:4", "--methods", "matching",
-                 "--lens", "mvsec"]) == 0
+                 "--duration", "0.5", "--lens", "mvsec"]) == 0
+    sim = {k: str(tmp_path / f"sim_outdoor_driving_s1_mvsec_{k}.hdf5") for k in ("data", "gt")}
     (row,) = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| outdoor_driving dt = 4")]
     res = read_result(tmp_path / "sim_outdoor_driving_s1_mvsec_dt4_matching.h5", load_flow=False)
     assert res.attrs["rectified_events"]

@@ -13,6 +13,13 @@ def small_stereo_sequence(folder, duration_s: float = 0.3, seed: int = 1) -> dic
     return simulate("outdoor_driving", folder, duration_s=duration_s, seed=seed, progress=False, camera_scale=0.25)
 
 
+
+def quarter_scale_simulate(scene, out_dir, **kwargs) -> dict:
+    """``simulate`` at ``camera_scale=0.25`` (65 x 86): what the accuracy scripts' tests patch over
+    ``benchmarks/_cases.simulate``, so that the scripts simulate their cases small (the settings
+    ``_cases.sequence`` records beside a sequence are the ones it asked for, at full scale)."""
+    return simulate(scene, out_dir, **kwargs, camera_scale=0.25)
+
 def depth_teacher_file(paths: dict, folder, num_events: int, seed: int = 0, flagged=(1,)):
     """``(teacher file, the monocular file it was made from, inverse depth (K, H, W))``: ``cmax solve DATA
     --method stereo-egomotion --stereo-depth scale --window-events num_events`` of the small sequence (which
