@@ -1446,9 +1446,11 @@ def _add_simulate(p: argparse.ArgumentParser) -> None:
                         "densities, gyro 0.005 deg/s/sqrt(Hz), accelerometer 400 ug/sqrt(Hz); DAVIS cameras carry an "
                         "MPU-6050/6150 or MPU-9250); written to NAME_calib/imu-NAME.yaml in Kalibr's keys")
     p.add_argument("--imu-gyro-bias", type=float, nargs=3, default=None, metavar=("WX", "WY", "WZ"),
-                   help="a constant bias (rad/s, the IMU's frame) added to every gyro sample (default none)")
+                   help="a constant bias (rad/s, the IMU's frame) added to every gyro sample (default none; at "
+                        "most 10 rad/s on each axis)")
     p.add_argument("--imu-gyro-random-walk", type=float, default=0.0, metavar="S",
-                   help="the gyro bias's random walk, rad/s^2/sqrt(Hz) (Kalibr's gyroscope_random_walk; default 0)")
+                   help="the gyro bias's random walk, rad/s^2/sqrt(Hz) (Kalibr's gyroscope_random_walk; default 0; "
+                        "at most 1)")
     p.add_argument("--no-progress", action="store_true", help=_NO_PROGRESS_HELP)
     p.add_argument("--overwrite", action="store_true", help="replace an existing sequence of that name")
     p.add_argument("--list", action="store_true", help="list the scenes and exit")
@@ -1456,7 +1458,7 @@ def _add_simulate(p: argparse.ArgumentParser) -> None:
 
 def _imu_settings(args) -> dict:
     """The SimConfig IMU fields of ``cmax simulate``'s options (checked; empty for an ideal IMU)."""
-    from eval.simulator.simulate import IMU_NOISE_PRESETS
+    from eval.simulator.simulate import IMU_NOISE_PRESETS, imu_error_bound_error
 
     out = {} if args.imu_noise == "ideal" else dict(IMU_NOISE_PRESETS[args.imu_noise])
     if args.imu_gyro_bias is not None:
@@ -1465,6 +1467,12 @@ def _imu_settings(args) -> dict:
         out["gyro_bias_rad_per_s"] = tuple(float(b) for b in args.imu_gyro_bias)
     if not (math.isfinite(args.imu_gyro_random_walk) and args.imu_gyro_random_walk >= 0):
         raise CliError(f"--imu-gyro-random-walk must be a finite number >= 0, got {args.imu_gyro_random_walk}")
+    # (SimConfig's bounds; checked here to name the option, before anything is simulated)
+    for option, field_name, value in (("--imu-gyro-bias", "gyro_bias_rad_per_s", args.imu_gyro_bias),
+                                      ("--imu-gyro-random-walk", "gyro_random_walk", args.imu_gyro_random_walk)):
+        large = None if value is None else imu_error_bound_error(field_name, value)
+        if large:
+            raise CliError(f"{option} {large}")
     if args.imu_gyro_random_walk > 0:
         out["gyro_random_walk"] = float(args.imu_gyro_random_walk)
     return out

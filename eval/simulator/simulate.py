@@ -111,6 +111,38 @@ def camera_scale_error(scale: float) -> str | None:
             f"on a side (the flow and egomotion solvers' default patch), which a scale of {least:.2g} or more gives")
 
 
+
+#: The largest IMU errors a :class:`SimConfig` takes, with their units and why: ``{field: (bound, units,
+#: why)}``, far above any MEMS IMU's (an MPU-6150's gyro white noise is 8.7e-5 rad/s/sqrt(Hz), its
+#: accelerometer's 3.9e-3 m/s^2/sqrt(Hz); bias walks of MEMS gyros are about 1e-5-1e-3 rad/s^2/sqrt(Hz)), so
+#: that a slip of the exponent is refused, not written as gyro samples of 1e299 rad/s. The bias bound holds
+#: for each axis.
+IMU_ERROR_BOUNDS = {
+    "gyro_noise_density": (0.1, "rad/s/sqrt(Hz)",
+                           "over 1000 times an MPU-6150's: 3 rad/s of white noise on each 1 kHz sample is no "
+                           "gyroscope"),
+    "gyro_random_walk": (1.0, "rad/s^2/sqrt(Hz)",
+                         "a bias wandering by about 1 rad/s in each second is no gyroscope"),
+    "gyro_bias_rad_per_s": (10.0, "rad/s",
+                            "MEMS gyros' biases are a few deg/s; one of 10 rad/s (570 deg/s) is no gyroscope"),
+    "accel_noise_density": (1.0, "m/s^2/sqrt(Hz)",
+                            "over 250 times an MPU-6150's: 3 g of white noise on each 1 kHz sample is no "
+                            "accelerometer"),
+    "accel_random_walk": (10.0, "m/s^3/sqrt(Hz)",
+                          "a bias wandering by about 1 g in each second is no accelerometer"),
+}
+
+
+def imu_error_bound_error(field_name: str, value) -> str | None:
+    """Why the finite ``value`` (a number; three for ``gyro_bias_rad_per_s``) is too large for the IMU error
+    ``field_name`` of :data:`IMU_ERROR_BOUNDS`, or None (the check of :class:`SimConfig` and of ``cmax
+    simulate``'s IMU options; the message names the bound, not the field)."""
+    bound, units, why = IMU_ERROR_BOUNDS[field_name]
+    if float(np.max(np.abs(np.asarray(value, dtype=np.float64)))) <= bound:
+        return None
+    each = " on each axis" if np.ndim(value) else ""
+    return f"must be at most {bound:g} {units}{each} ({why}), got {value!r}"
+
 @dataclass(frozen=True)
 class SimConfig:
     """Simulator settings (all have defaults; units in the names).
@@ -135,8 +167,8 @@ class SimConfig:
     ``gyro_noise_density`` (rad/s/sqrt(Hz)) and ``accel_noise_density`` (m/s^2/sqrt(Hz)) white noise,
     ``gyro_random_walk`` (rad/s^2/sqrt(Hz)) and ``accel_random_walk`` (m/s^3/sqrt(Hz)) bias random walks
     from zero, and a constant ``gyro_bias_rad_per_s`` (3,) added to every gyro sample (IMU frame); drawn
-    from their own random stream of the seed, so the events and GT do not change with them. Presets:
-    :data:`IMU_NOISE_PRESETS`.
+    from their own random stream of the seed, so the events and GT do not change with them; each at most its
+    :data:`IMU_ERROR_BOUNDS` (no IMU has larger ones). Presets: :data:`IMU_NOISE_PRESETS`.
     ``progress``: show a tqdm progress bar.
     """
 
@@ -197,6 +229,10 @@ class SimConfig:
         if (isinstance(bias, (str, bytes)) or np.shape(bias) != (3,)
                 or not all(isinstance(b, (int, float, np.integer, np.floating)) and np.isfinite(b) for b in bias)):
             raise ValueError(f"SimConfig.gyro_bias_rad_per_s must be three finite rad/s values, got {bias!r}")
+        for name in IMU_ERROR_BOUNDS:
+            large = imu_error_bound_error(name, getattr(self, name))
+            if large:
+                raise ValueError(f"SimConfig.{name} {large}")
         if not (0 < self.motion_percentile <= 100):
             raise ValueError("SimConfig.motion_percentile must be in (0, 100]")
         if self.hot_pixel_fraction > 1:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import importlib
 import os
+import re
 from dataclasses import replace
 from pathlib import Path
 
@@ -440,6 +441,26 @@ def test_imu_errors_follow_kalibrs_noise_model():
         with pytest.raises(ValueError, match="SimConfig"):
             SimConfig(**bad)
 
+
+
+def test_imu_errors_no_imu_has_are_refused_naming_the_field():
+    """SimConfig took any finite IMU error (gyro_random_walk=1e300 gave gyro samples of about 1e299 rad/s):
+    each is refused beyond its IMU_ERROR_BOUNDS, the message naming the field and the bound; the bounds
+    themselves are taken, and the presets lie within them."""
+    from eval.simulator.simulate import IMU_ERROR_BOUNDS, IMU_NOISE_PRESETS
+
+    assert set(IMU_ERROR_BOUNDS) == {"gyro_noise_density", "gyro_random_walk", "gyro_bias_rad_per_s",
+                                     "accel_noise_density", "accel_random_walk"}
+    for name, (bound, units, _) in IMU_ERROR_BOUNDS.items():
+        at, beyond = ((bound, -bound, 0.0), (0.0, -1.5 * bound, 0.0)) if name == "gyro_bias_rad_per_s" else \
+            (bound, 1.5 * bound)
+        SimConfig(**{name: at}, progress=False)
+        with pytest.raises(ValueError, match=rf"SimConfig\.{name} must be at most {bound:g} {re.escape(units)}"):
+            SimConfig(**{name: beyond}, progress=False)
+    with pytest.raises(ValueError, match="SimConfig.gyro_random_walk must be at most 1 "):
+        SimConfig(gyro_random_walk=1e300)
+    for preset in IMU_NOISE_PRESETS.values():
+        SimConfig(**preset)
 
 def test_a_noisy_imu_leaves_the_rest_of_the_sequence_alone(tmp_path):
     """The IMU's errors come from their own random stream: events, frames and GT are those of the ideal IMU's

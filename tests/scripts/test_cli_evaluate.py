@@ -310,7 +310,10 @@ def test_simulate_wiring(tmp_path, capsys, monkeypatch):
     assert rc == 0 and seen["still_start_s"] == 0.25 and "still for 0.25 s" in stdout, err
     for argv, msg in ((["--imu-gyro-bias", 0, "nan", 0], "--imu-gyro-bias must be three finite"),
                       (["--duration", 1, "--still-start", 1], "--still-start must be in [0, --duration)"),
-                      (["--imu-gyro-random-walk", -1], "--imu-gyro-random-walk must be a finite number >= 0")):
+                      (["--imu-gyro-random-walk", -1], "--imu-gyro-random-walk must be a finite number >= 0"),
+                      # a slip of the exponent wrote gyro samples of about 1e299 rad/s
+                      (["--imu-gyro-random-walk", 1e300], "--imu-gyro-random-walk must be at most 1 rad/s^2/sqrt(Hz)"),
+                      (["--imu-gyro-bias", 0, 20, 0], "--imu-gyro-bias must be at most 10 rad/s on each axis")):
         seen.clear()
         rc, _, err = cli(capsys, "simulate", "rotation", "--out", tmp_path, "--name", "z", *argv)
         assert rc == 2 and msg in err and not seen, (argv, err)
