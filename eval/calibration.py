@@ -913,7 +913,7 @@ def parse_simple_yaml(text: str, source: str = "<yaml>"):
     """
     lines = []
     pending = None
-    for number, raw in enumerate(text.splitlines(), 1):
+    for number, raw in enumerate(text.removeprefix("\ufeff").splitlines(), 1):
         line = raw.split(" #")[0] if "'" not in raw and '"' not in raw else raw
         if line.lstrip().startswith("#") or not line.strip() or line.strip() == "---":
             continue
@@ -1036,8 +1036,8 @@ def _camchain_mapping(yaml_path, cams) -> tuple[Path, dict]:
     path = Path(yaml_path)
     if not path.is_file():
         raise CalibrationError(f"{path}: camchain file not found")
-    try:
-        text = path.read_text()
+    try:  # (UTF-8, as YAML is, whatever the locale; a byte-order mark, which some Windows editors write, skipped)
+        text = path.read_text(encoding="utf-8-sig")
     except UnicodeDecodeError as exc:
         raise CalibrationError(f"{path}: not a text (YAML) file ({exc})") from exc
     data = parse_simple_yaml(text, str(path))

@@ -480,3 +480,14 @@ def test_write_camchain_refuses_an_extra_string_with_a_line_break(tmp_path):
     left = dataclasses.replace(MVSEC_INDOOR_FLYING_LEFT, extras={"rostopic": "/davis/left/events"})
     write_camchain(tmp_path / "c.yaml", StereoCalibration(left, MVSEC_INDOOR_FLYING_RIGHT))
     assert read_camchain(tmp_path / "c.yaml").left.extras["rostopic"] == "/davis/left/events"
+
+
+def test_a_camchain_with_a_byte_order_mark_reads(tmp_path):
+    """A UTF-8 byte-order mark (which some Windows editors write) was read as part of the first key, '\\ufeffcam0':
+    'missing key cam0' for a valid camchain."""
+    path = tmp_path / "camchain-bom.yaml"
+    path.write_bytes(b"\xef\xbb\xbf" + KALIBR_SAMPLE.replace("\n", "\r\n").encode())
+    st = read_camchain(path)
+    assert st.left.intrinsics == MVSEC_INDOOR_FLYING_LEFT.intrinsics
+    assert read_camera(path, "cam1").resolution == (346, 260)
+    assert parse_simple_yaml("\ufeffa: 1\n") == {"a": 1}
