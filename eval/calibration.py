@@ -894,6 +894,35 @@ def _flow(text: str, where: str):
     return value
 
 
+def _opens_quote(prev: str) -> bool:
+    """Whether a quote character after ``prev`` (the last non-blank character before it on the line, "" for none)
+    opens a quoted string: at the start of a value, key, list item or flow list entry (in ``it's`` it does not)."""
+    return prev in ("", ":", "-", "[", ",")
+
+
+def _strip_comment(line: str) -> str:
+    """``line`` without its comment and trailing blanks: a ``#`` at the start of the line or after a space or tab,
+    outside a quoted string, starts one (YAML's rule; ``a#b`` and ``'a #b'`` hold none)."""
+    quote, prev, i = None, "", 0
+    while i < len(line):
+        c = line[i]
+        if quote is not None:
+            if quote == '"' and c == "\\":
+                i += 1  # (an escaped character, a quote among them)
+            elif c == quote and quote == "'" and line[i + 1:i + 2] == "'":
+                i += 1  # ('' is a quote inside a single-quoted string)
+            elif c == quote:
+                quote, prev = None, c
+        elif c == "#" and (i == 0 or line[i - 1] in " \t"):
+            return line[:i].rstrip()
+        elif c in "'\"" and _opens_quote(prev):
+            quote = c
+        elif not c.isspace():
+            prev = c
+        i += 1
+    return line.rstrip()
+
+
 def _value(text: str, where: str):
     text = text.strip()
     return _flow(text, where) if text.startswith("[") else _scalar(text)
@@ -914,7 +943,7 @@ def parse_simple_yaml(text: str, source: str = "<yaml>"):
     lines = []
     pending = None
     for number, raw in enumerate(text.removeprefix("\ufeff").splitlines(), 1):
-        line = raw.split(" #")[0] if "'" not in raw and '"' not in raw else raw
+        line = _strip_comment(raw)
         if line.lstrip().startswith("#") or not line.strip() or line.strip() == "---":
             continue
         if "\t" in line[: len(line) - len(line.lstrip())]:

@@ -491,3 +491,24 @@ def test_a_camchain_with_a_byte_order_mark_reads(tmp_path):
     assert st.left.intrinsics == MVSEC_INDOOR_FLYING_LEFT.intrinsics
     assert read_camera(path, "cam1").resolution == (346, 260)
     assert parse_simple_yaml("\ufeffa: 1\n") == {"a": 1}
+
+
+def test_comments_are_stripped_on_lines_with_quote_characters(tmp_path):
+    """A comment was kept whenever its line held a quote character anywhere, the comment's own apostrophe
+    included: 'timeshift_cam_imu: 0.002  # Kalibr's estimate' read as that whole string, 'camera_model: pinhole
+    # Kalibr's' was refused as an unknown camera model; a '#' after a tab started no comment either."""
+    text = (KALIBR_SAMPLE.replace("timeshift_cam_imu: 0.002", "timeshift_cam_imu: 0.002  # Kalibr's estimate")
+            .replace("  camera_model: pinhole", "  camera_model: pinhole # Kalibr's default")
+            .replace("rostopic: /davis/left/image_raw   # a comment", "rostopic: '/davis/left/image_raw'\t# quoted")
+            .replace("resolution: [346, 260]\n  rostopic", "resolution: [346, 260] # it's W, H\n  rostopic"))
+    path = tmp_path / "camchain-comments.yaml"
+    path.write_text(text)
+    left = read_camchain(path).left
+    assert left.extras == {"T_cam_imu": [[0.9999, -0.0101, 0.0061, 0.0016], [0.0101, 0.9999, -0.0054, -0.0035],
+                                         [-0.0062, 0.0054, 0.9999, -0.0211], [0.0, 0.0, 0.0, 1.0]],
+                           "cam_overlaps": [1], "camera_model": "pinhole", "rostopic": "/davis/left/image_raw",
+                           "timeshift_cam_imu": 0.002}
+    assert left.resolution == (346, 260)
+    # a '#' inside quotes or not after a blank is no comment; an apostrophe inside a plain value opens no quote
+    assert parse_simple_yaml("a: 'x #y' # z\nb: \"it's #2\"\nc: p#q\nd: it's # no quote\n") == {
+        "a": "x #y", "b": "it's #2", "c": "p#q", "d": "it's"}
