@@ -938,14 +938,29 @@ def parse_simple_yaml(text: str, source: str = "<yaml>"):
     Supported: ``key: value`` mappings nested by indentation, ``key:`` followed by a more-indented
     block or a block sequence (``- value``, possibly at the key's own indentation), flow lists
     (possibly nested, possibly over several lines), numbers, booleans, null, plain and quoted strings,
-    ``#`` comments. Anything else raises :class:`CalibrationError` with the line number.
+    ``#`` comments, one document (directives such as ``%YAML 1.1`` before it, its ``---`` start and ``...`` end
+    marks). Anything else raises :class:`CalibrationError` with the line number.
     """
     lines = []
     pending = None
+    started = ended = False  # (a "---" read; a "..." read)
     for number, raw in enumerate(text.removeprefix("\ufeff").splitlines(), 1):
         line = _strip_comment(raw)
-        if line.lstrip().startswith("#") or not line.strip() or line.strip() == "---":
+        if not line.strip():
             continue
+        if line.startswith("%") and not lines and pending is None and not started:
+            continue  # a directive (%YAML 1.1, %TAG ...), before the document
+        if line == "---" or line.startswith("--- "):
+            if lines or pending is not None or started or line != "---":
+                raise CalibrationError(f"{source}:{number}: only one YAML document (one '---' start, before its "
+                                       f"content) is supported, got {line.strip()!r}")
+            started = True
+            continue
+        if line == "...":
+            ended = True
+            continue
+        if ended:
+            raise CalibrationError(f"{source}:{number}: content after the document's end ('...')")
         if "\t" in line[: len(line) - len(line.lstrip())]:
             raise CalibrationError(f"{source}:{number}: tabs in indentation")
         if pending is not None:

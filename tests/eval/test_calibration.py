@@ -512,3 +512,20 @@ def test_comments_are_stripped_on_lines_with_quote_characters(tmp_path):
     # a '#' inside quotes or not after a blank is no comment; an apostrophe inside a plain value opens no quote
     assert parse_simple_yaml("a: 'x #y' # z\nb: \"it's #2\"\nc: p#q\nd: it's # no quote\n") == {
         "a": "x #y", "b": "it's #2", "c": "p#q", "d": "it's"}
+
+
+def test_yaml_directives_and_document_marks(tmp_path):
+    """A '%YAML 1.1' directive before the document (or OpenCV's '%YAML:1.0') was 'expected key: value', a '...'
+    document end the same; a second '---' document was merged into the first without a word."""
+    for head, tail in (("%YAML 1.1\n---\n", ""), ("%YAML:1.0\n# c\n---\n", "...\n"), ("---\n", "...\n# end\n"),
+                       ("", "...\n")):
+        path = tmp_path / "camchain-doc.yaml"
+        path.write_text(head + KALIBR_SAMPLE + tail)
+        assert read_camchain(path).left.intrinsics == MVSEC_INDOOR_FLYING_LEFT.intrinsics
+    assert parse_simple_yaml("%YAML 1.1\n%TAG ! tag:x,2000:\n--- # start\na: 1\n... # end\n") == {"a": 1}
+    for text, line, message in (("a: 1\n---\nb: 2\n", 2, "only one YAML document"),
+                                ("---\n---\na: 1\n", 2, "only one YAML document"),
+                                ("a: 1\n...\nb: 2\n", 3, r"content after the document's end \('...'\)"),
+                                ("a: 1\n%YAML 1.1\n", 2, "expected 'key: value'")):
+        with pytest.raises(CalibrationError, match=rf"^c\.yaml:{line}: {message}"):
+            parse_simple_yaml(text, "c.yaml")
