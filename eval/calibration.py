@@ -856,8 +856,9 @@ def _scalar(text: str):
 
 
 def _flow(text: str, where: str):
-    """Parse a flow list such as ``[1, [2, 3], x]``."""
+    """Parse a flow list such as ``[1, [2, 3], x, 'y, [z]']`` (a quoted entry may hold commas and brackets)."""
     pos = 0
+    masked = _mask_quotes(text)
 
     def parse():
         nonlocal pos
@@ -867,7 +868,7 @@ def _flow(text: str, where: str):
         items = []
         token = ""
         while pos < len(text):
-            c = text[pos]
+            c = masked[pos]  # (the structure; the entries' characters are text's)
             if c == "[":
                 items.append(parse())
                 token = None
@@ -884,7 +885,7 @@ def _flow(text: str, where: str):
                 if c.strip():
                     raise CalibrationError(f"{where}: unexpected {c!r} after a nested list in {text!r}")
             else:
-                token += c
+                token += text[pos]
             pos += 1
         raise CalibrationError(f"{where}: unterminated list {text!r}")
 
@@ -900,27 +901,47 @@ def _opens_quote(prev: str) -> bool:
     return prev in ("", ":", "-", "[", ",")
 
 
-def _strip_comment(line: str) -> str:
-    """``line`` without its comment and trailing blanks: a ``#`` at the start of the line or after a space or tab,
-    outside a quoted string, starts one (YAML's rule; ``a#b`` and ``'a #b'`` hold none)."""
+def _mask_quotes(line: str) -> str:
+    """``line`` with the characters inside its quoted strings (not the quotes) replaced by ``_``, the same length:
+    for finding its comment, brackets and commas (a quoted ``'a, [b] #c'`` holds none of them). An unterminated
+    quote runs to the end of the line."""
+    out = list(line)
     quote, prev, i = None, "", 0
     while i < len(line):
         c = line[i]
         if quote is not None:
-            if quote == '"' and c == "\\":
-                i += 1  # (an escaped character, a quote among them)
+            if quote == '"' and c == "\\" and i + 1 < len(line):
+                out[i] = out[i + 1] = "_"  # (an escaped character, a quote among them)
+                i += 1
             elif c == quote and quote == "'" and line[i + 1:i + 2] == "'":
-                i += 1  # ('' is a quote inside a single-quoted string)
+                out[i] = out[i + 1] = "_"  # ('' is a quote inside a single-quoted string)
+                i += 1
             elif c == quote:
                 quote, prev = None, c
-        elif c == "#" and (i == 0 or line[i - 1] in " \t"):
-            return line[:i].rstrip()
+            else:
+                out[i] = "_"
         elif c in "'\"" and _opens_quote(prev):
             quote = c
         elif not c.isspace():
             prev = c
         i += 1
+    return "".join(out)
+
+
+def _strip_comment(line: str) -> str:
+    """``line`` without its comment and trailing blanks: a ``#`` at the start of the line or after a space or tab,
+    outside a quoted string, starts one (YAML's rule; ``a#b`` and ``'a #b'`` hold none)."""
+    masked = _mask_quotes(line)
+    for i, c in enumerate(masked):
+        if c == "#" and (i == 0 or masked[i - 1] in " \t"):
+            return line[:i].rstrip()
     return line.rstrip()
+
+
+def _open_brackets(line: str) -> int:
+    """How many more ``[`` than ``]`` ``line`` holds outside its quoted strings."""
+    masked = _mask_quotes(line)
+    return masked.count("[") - masked.count("]")
 
 
 def _value(text: str, where: str):
@@ -965,12 +986,12 @@ def parse_simple_yaml(text: str, source: str = "<yaml>"):
             raise CalibrationError(f"{source}:{number}: tabs in indentation")
         if pending is not None:
             pending[2] += " " + line.strip()
-            if pending[2].count("[") == pending[2].count("]"):
+            if _open_brackets(pending[2]) <= 0:
                 lines.append(tuple(pending))
                 pending = None
             continue
         entry = [number, len(line) - len(line.lstrip()), line.strip()]
-        if entry[2].count("[") > entry[2].count("]"):
+        if _open_brackets(entry[2]) > 0:
             pending = entry
         else:
             lines.append(tuple(entry))

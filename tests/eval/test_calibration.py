@@ -529,3 +529,14 @@ def test_yaml_directives_and_document_marks(tmp_path):
                                 ("a: 1\n%YAML 1.1\n", 2, "expected 'key: value'")):
         with pytest.raises(CalibrationError, match=rf"^c\.yaml:{line}: {message}"):
             parse_simple_yaml(text, "c.yaml")
+
+
+def test_quoted_strings_may_hold_commas_and_brackets(tmp_path):
+    """Flow lists were split at every comma and bracket, inside quotes too: ['a, b', c] read as ["'a", "b'", 'c'], a
+    value '[x' as an unterminated list, and write_camchain wrote such extras to a file it read back otherwise."""
+    assert parse_simple_yaml("a: ['x, y', \"[z]\", 3]\nb: '[x'\nc: [\"p]\",\n  'q']\nd: [it's, ok]\n") == {
+        "a": ["x, y", "[z]", 3], "b": "[x", "c": ["p]", "q"], "d": ["it's", "ok"]}
+    extras = {"names": ["a,b", "c]", "[d"], "rows": [["e, f", 1.5], ["g", 2]], "rostopic": "[x"}
+    left = dataclasses.replace(MVSEC_INDOOR_FLYING_LEFT, extras=extras)
+    back = read_camchain(write_camchain(tmp_path / "c.yaml", StereoCalibration(left, MVSEC_INDOOR_FLYING_RIGHT)))
+    assert back.left.extras == {"camera_model": "pinhole", **extras}
