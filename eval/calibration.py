@@ -876,6 +876,8 @@ def _flow(text: str, where: str):
             if c in ",]":
                 if token is not None and token.strip():
                     items.append(_scalar(token))
+                elif token is not None and c == ",":  # (an empty list and a trailing comma are YAML's, [1,, 2] not)
+                    raise CalibrationError(f"{where}: an empty entry (two commas, or a comma first) in list {text!r}")
                 token = ""
                 pos += 1
                 if c == "]":

@@ -540,3 +540,18 @@ def test_quoted_strings_may_hold_commas_and_brackets(tmp_path):
     left = dataclasses.replace(MVSEC_INDOOR_FLYING_LEFT, extras=extras)
     back = read_camchain(write_camchain(tmp_path / "c.yaml", StereoCalibration(left, MVSEC_INDOOR_FLYING_RIGHT)))
     assert back.left.extras == {"camera_model": "pinhole", **extras}
+
+
+def test_an_empty_flow_list_entry_is_refused(tmp_path):
+    """An empty entry ([a,, b]) was dropped without a word: a radtan camera's [k1, , p1, p2, k3] (k2 deleted) read
+    as Kalibr's four k1, k2, p1, p2, each coefficient in another one's place."""
+    path = tmp_path / "camchain-radtan.yaml"
+    path.write_text("cam0:\n  distortion_model: radtan\n  distortion_coeffs: [-0.3, , 0.001, 0.002, 0.01]\n"
+                    "  intrinsics: [200, 200, 120, 90]\n  resolution: [240, 180]\n")
+    with pytest.raises(CalibrationError, match=rf"^{re.escape(str(path))}:3: an empty entry .* in list"):
+        read_camera(path)
+    for text in ("a: [1,, 2]\n", "a: [, 1]\n", "a: [,]\n", "a: [[1], [2],, [3]]\n"):
+        with pytest.raises(CalibrationError, match=r"^<yaml>:1: an empty entry"):
+            parse_simple_yaml(text)
+    assert parse_simple_yaml("a: [1, 2,]\nb: []\nc: [[1],]\nd: [[], 1]\n") == {"a": [1, 2], "b": [], "c": [[1]],
+                                                                               "d": [[], 1]}
