@@ -844,13 +844,17 @@ def _scalar(text: str):
         return text[1:-1]
     if re.fullmatch(r"[-+]?\d+", text):
         return int(text)
-    if _NUMBER.match(text) or text.lower() in (".nan", ".inf", "-.inf", "+.inf"):
-        return float(text.replace(".nan", "nan").replace(".inf", "inf"))
-    if text in ("true", "True"):
+    if _NUMBER.match(text):
+        return float(text)
+    if re.fullmatch(r"[-+]?\.(inf|Inf|INF)", text):  # (YAML's spellings; float() took none of the capitalised ones)
+        return -np.inf if text[0] == "-" else np.inf
+    if text in (".nan", ".NaN", ".NAN"):
+        return np.nan
+    if text in ("true", "True", "TRUE"):
         return True
-    if text in ("false", "False"):
+    if text in ("false", "False", "FALSE"):
         return False
-    if text in ("null", "~", ""):
+    if text in ("null", "Null", "NULL", "~", ""):
         return None
     return text
 

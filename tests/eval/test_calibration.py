@@ -555,3 +555,20 @@ def test_an_empty_flow_list_entry_is_refused(tmp_path):
             parse_simple_yaml(text)
     assert parse_simple_yaml("a: [1, 2,]\nb: []\nc: [[1],]\nd: [[], 1]\n") == {"a": [1, 2], "b": [], "c": [[1]],
                                                                                "d": [[], 1]}
+
+
+def test_yaml_special_scalars_in_every_spelling(tmp_path):
+    """'.NaN' and '.Inf' (YAML's spellings) reached float() as they were: a bare ValueError naming neither file nor
+    line; 'Null', 'NULL', 'TRUE' and 'FALSE' read as strings."""
+    data = parse_simple_yaml("a: [.nan, .NaN, .NAN]\nb: [.inf, .Inf, +.INF, -.Inf, -.inf]\n"
+                             "c: [null, Null, NULL, ~]\nd: [true, True, TRUE, false, False, FALSE]\ne: [.nAn, NULl]\n")
+    assert all(np.isnan(v) for v in data["a"]) and data["b"] == [np.inf] * 3 + [-np.inf] * 2
+    assert data["c"] == [None] * 4 and data["d"] == [True] * 3 + [False] * 3 and data["e"] == [".nAn", "NULl"]
+    path = tmp_path / "camchain-nan.yaml"
+    path.write_text(KALIBR_SAMPLE.replace("[-0.048, 0.0101,", "[.NaN, 0.0101,"))
+    with pytest.raises(CalibrationError, match=rf"^{re.escape(str(path))}: cam1: distortion_coeffs: holds NaN/inf"):
+        read_camchain(path)
+    # written back as strings that read as themselves
+    left = dataclasses.replace(MVSEC_INDOOR_FLYING_LEFT, extras={"a": "NULL", "b": ".Inf", "c": "FALSE"})
+    back = read_camchain(write_camchain(tmp_path / "c.yaml", StereoCalibration(left, MVSEC_INDOOR_FLYING_RIGHT)))
+    assert back.left.extras == {"camera_model": "pinhole", "a": "NULL", "b": ".Inf", "c": "FALSE"}
