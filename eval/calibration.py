@@ -963,7 +963,7 @@ def parse_simple_yaml(text: str, source: str = "<yaml>"):
     """Parse the YAML subset of Kalibr camchains into dicts, lists and scalars.
 
     Supported: ``key: value`` mappings nested by indentation, ``key:`` followed by a more-indented
-    block or a block sequence (``- value``, possibly at the key's own indentation), flow lists
+    block, flow list or a block sequence (``- value``, possibly at the key's own indentation), flow lists
     (possibly nested, possibly over several lines), numbers, booleans, null, plain and quoted strings,
     ``#`` comments, one document (directives such as ``%YAML 1.1`` before it, its ``---`` start and ``...`` end
     marks). Anything else raises :class:`CalibrationError` with the line number.
@@ -1008,6 +1008,8 @@ def parse_simple_yaml(text: str, source: str = "<yaml>"):
         number, ind, content = lines[i]
         if _is_item(content):
             return sequence(i, ind)
+        if content.startswith("["):  # (a flow list on the lines after its key: 'intrinsics:' then '  [fx, ...]')
+            return _flow(content, f"{source}:{number}"), i + 1
         return mapping(i, ind)
 
     def sequence(i: int, indent: int):

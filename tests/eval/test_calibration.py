@@ -572,3 +572,18 @@ def test_yaml_special_scalars_in_every_spelling(tmp_path):
     left = dataclasses.replace(MVSEC_INDOOR_FLYING_LEFT, extras={"a": "NULL", "b": ".Inf", "c": "FALSE"})
     back = read_camchain(write_camchain(tmp_path / "c.yaml", StereoCalibration(left, MVSEC_INDOOR_FLYING_RIGHT)))
     assert back.left.extras == {"camera_model": "pinhole", "a": "NULL", "b": ".Inf", "c": "FALSE"}
+
+
+def test_a_flow_list_may_start_on_the_line_after_its_key(tmp_path):
+    """'intrinsics:' followed by an indented '[fx, fy, cx, cy]' (a long list wrapped by hand) was 'expected
+    key: value' at the list's line."""
+    path = tmp_path / "camchain-wrapped.yaml"
+    path.write_text(KALIBR_SAMPLE.replace("  intrinsics: [226.38018519795807, 226.15002947047415,",
+                                          "  intrinsics:\n    [226.38018519795807,\n     226.15002947047415,")
+                    .replace("  rectification_matrix: [[1.0,", "  rectification_matrix:\n      [[1.0,"))
+    st = read_camchain(path)
+    assert st.left.intrinsics == MVSEC_INDOOR_FLYING_LEFT.intrinsics
+    np.testing.assert_array_equal(st.right.rectification_matrix, np.eye(3))
+    assert parse_simple_yaml("a:\n  [1, [2]]\nb: 3\n") == {"a": [1, [2]], "b": 3}
+    with pytest.raises(CalibrationError, match=r"^<yaml>:3: unexpected indentation"):
+        parse_simple_yaml("a:\n  [1, 2]\n  [3]\n")
