@@ -1071,10 +1071,10 @@ def _camera_from_yaml(entry, cam: str, source: str) -> CameraCalibration:
              "projection_matrix", "T_cn_cnm1"}
     try:
         return CameraCalibration(
-            intrinsics=tuple(entry["intrinsics"]),
-            distortion_model=model,
+            intrinsics=entry["intrinsics"],  # (as read: tuple() of 5 was "'int' object is not iterable", naming
+            distortion_model=model,  # no key, and of a string its characters)
             distortion_coeffs=entry["distortion_coeffs"],
-            resolution=tuple(entry["resolution"]),
+            resolution=entry["resolution"],
             rectification_matrix=entry.get("rectification_matrix"),
             projection_matrix=entry.get("projection_matrix"),
             T_cn_cnm1=entry.get("T_cn_cnm1"),

@@ -587,3 +587,24 @@ def test_a_flow_list_may_start_on_the_line_after_its_key(tmp_path):
     assert parse_simple_yaml("a:\n  [1, [2]]\nb: 3\n") == {"a": [1, [2]], "b": 3}
     with pytest.raises(CalibrationError, match=r"^<yaml>:3: unexpected indentation"):
         parse_simple_yaml("a:\n  [1, 2]\n  [3]\n")
+
+
+@pytest.mark.parametrize("edit, message", [
+    (("intrinsics: [226.38018519795807, 226.15002947047415, 173.6470807871759, 133.73271487507847]",
+      "intrinsics: 226.38018519795807, 226.15002947047415]"),
+     r"cam0: intrinsics: expected \(fx, fy, cx, cy\), .* got '226.38018519795807, 226.15002947047415\]'"),
+    (("intrinsics: [226.38018519795807, 226.15002947047415, 173.6470807871759, 133.73271487507847]",
+      "intrinsics: 5"), r"cam0: intrinsics: expected \(fx, fy, cx, cy\), .* got 5$"),
+    (("resolution: [346, 260]\n  rostopic", "resolution:\n  rostopic"),
+     r"cam0: resolution: expected \(W, H\) positive whole numbers, got None$"),
+    (("resolution: [346, 260]\n  rostopic", "resolution: 346\n  rostopic"),
+     r"cam0: resolution: expected \(W, H\) positive whole numbers, got 346$"),
+])
+def test_a_camera_value_of_the_wrong_kind_is_named(tmp_path, edit, message):
+    """tuple() of the intrinsics and resolution as read: a number or nothing there was "cam0: 'int' object is not
+    iterable" (or 'NoneType'), naming no key, and a string (a list missing its '[') was taken apart into its
+    characters ('2', '2', '6', '.', ...)."""
+    path = tmp_path / "camchain-kind.yaml"
+    path.write_text(KALIBR_SAMPLE.replace(*edit, 1))
+    with pytest.raises(CalibrationError, match=rf"^{re.escape(str(path))}: {message}"):
+        read_camchain(path)
