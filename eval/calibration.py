@@ -968,6 +968,13 @@ def parse_simple_yaml(text: str, source: str = "<yaml>"):
     ``#`` comments, one document (directives such as ``%YAML 1.1`` before it, its ``---`` start and ``...`` end
     marks). Anything else raises :class:`CalibrationError` with the line number.
     """
+    return _parse_yaml(text, source)[0]
+
+
+def _parse_yaml(text: str, source: str):
+    """(:func:`parse_simple_yaml`'s value, the line number of each mapping key by its path of keys, e.g.
+    ``("cam0", "intrinsics")``: for the errors about a value found valid YAML)."""
+    key_lines = {}
     lines = []
     pending = None
     started = ended = False  # (a "---" read; a "..." read)
@@ -1004,13 +1011,13 @@ def parse_simple_yaml(text: str, source: str = "<yaml>"):
     if pending is not None:
         raise CalibrationError(f"{source}:{pending[0]}: unterminated list")
 
-    def block(i: int, indent: int):
+    def block(i: int, indent: int, path: tuple = ()):
         number, ind, content = lines[i]
         if _is_item(content):
             return sequence(i, ind)
         if content.startswith("["):  # (a flow list on the lines after its key: 'intrinsics:' then '  [fx, ...]')
             return _flow(content, f"{source}:{number}"), i + 1
-        return mapping(i, ind)
+        return mapping(i, ind, path)
 
     def sequence(i: int, indent: int):
         out = []
@@ -1023,7 +1030,7 @@ def parse_simple_yaml(text: str, source: str = "<yaml>"):
             i += 1
         return out, i
 
-    def mapping(i: int, indent: int):
+    def mapping(i: int, indent: int, path: tuple):
         out = {}
         while i < len(lines) and lines[i][1] == indent:
             number, _, content = lines[i]
@@ -1035,12 +1042,13 @@ def parse_simple_yaml(text: str, source: str = "<yaml>"):
             key, rest = m.group(1).strip(), (m.group(3) or "").strip()
             if key in out:
                 raise CalibrationError(f"{source}:{number}: duplicate key {key!r}")
+            key_lines[path + (key,)] = number
             i += 1
             if rest:
                 out[key] = _value(rest, f"{source}:{number}")
             elif i < len(lines) and (lines[i][1] > indent
                                      or (lines[i][1] == indent and _is_item(lines[i][2]))):
-                out[key], i = block(i, lines[i][1])
+                out[key], i = block(i, lines[i][1], path + (key,))
             else:
                 out[key] = None
         if i < len(lines) and lines[i][1] > indent:
@@ -1048,25 +1056,33 @@ def parse_simple_yaml(text: str, source: str = "<yaml>"):
         return out, i
 
     if not lines:
-        return {}
+        return {}, key_lines
     result, i = block(0, lines[0][1])
     if i != len(lines):
         raise CalibrationError(f"{source}:{lines[i][0]}: unexpected indentation or content")
-    return result
+    return result, key_lines
 
 
-def _camera_from_yaml(entry, cam: str, source: str) -> CameraCalibration:
+def _camera_from_yaml(entry, cam: str, source: str, key_lines=None) -> CameraCalibration:
+    """Camera ``cam`` of a camchain from its parsed ``entry``; its errors name ``source``, ``cam`` and the key, and
+    the key's line where ``key_lines`` (:func:`_parse_yaml`'s) has it."""
+    key_lines = key_lines or {}
+
+    def at(key=None) -> str:
+        number = key_lines.get((cam, key)) or key_lines.get((cam,))
+        return f" (line {number})" if number else ""
+
     if not isinstance(entry, dict):
-        raise CalibrationError(f"{source}: {cam} is not a mapping")
+        raise CalibrationError(f"{source}: {cam} is not a mapping{at()}")
     required = ("intrinsics", "distortion_coeffs", "resolution")
     for key in required:
         if key not in entry:
-            raise CalibrationError(f"{source}: missing key {cam}/{key}")
+            raise CalibrationError(f"{source}: missing key {cam}/{key}{at()}")
     model = entry.get("distortion_model", "equidistant")
     camera_model = entry.get("camera_model", "pinhole")
     if camera_model != "pinhole":  # (Kalibr's omni, ds, eucm: other intrinsics, another projection)
         raise CalibrationError(f"{source}: {cam}: camera_model {camera_model!r} is not supported (only 'pinhole', "
-                               "intrinsics [fx, fy, cx, cy])")
+                               f"intrinsics [fx, fy, cx, cy]){at('camera_model')}")
     known = {"intrinsics", "distortion_coeffs", "distortion_model", "resolution", "rectification_matrix",
              "projection_matrix", "T_cn_cnm1"}
     try:
@@ -1080,8 +1096,9 @@ def _camera_from_yaml(entry, cam: str, source: str) -> CameraCalibration:
             T_cn_cnm1=entry.get("T_cn_cnm1"),
             extras={k: v for k, v in entry.items() if k not in known},
         )
-    except (CalibrationError, TypeError, ValueError) as exc:
-        raise CalibrationError(f"{source}: {cam}: {exc}") from exc
+    except (CalibrationError, TypeError, ValueError) as exc:  # (CameraCalibration's errors start with the key)
+        key = re.match(r"(\w+):", str(exc))
+        raise CalibrationError(f"{source}: {cam}: {exc}{at(key and key.group(1))}") from exc
 
 
 def find_camchain(calib) -> Path:
@@ -1106,6 +1123,11 @@ def find_camchain(calib) -> Path:
 
 def _camchain_mapping(yaml_path, cams) -> tuple[Path, dict]:
     """(path, the parsed top-level mapping) of a camchain YAML holding the cameras ``cams``."""
+    return _camchain_lines(yaml_path, cams)[:2]
+
+
+def _camchain_lines(yaml_path, cams) -> tuple[Path, dict, dict]:
+    """:func:`_camchain_mapping`'s (path, mapping) and the line of each key (:func:`_parse_yaml`'s)."""
     path = Path(yaml_path)
     if not path.is_file():
         raise CalibrationError(f"{path}: camchain file not found")
@@ -1113,20 +1135,20 @@ def _camchain_mapping(yaml_path, cams) -> tuple[Path, dict]:
         text = path.read_text(encoding="utf-8-sig")
     except UnicodeDecodeError as exc:
         raise CalibrationError(f"{path}: not a text (YAML) file ({exc})") from exc
-    data = parse_simple_yaml(text, str(path))
+    data, key_lines = _parse_yaml(text, str(path))
     if not isinstance(data, dict):
         raise CalibrationError(f"{path}: top level is not a mapping")
     for cam in cams:
         if cam not in data:
             raise CalibrationError(f"{path}: missing key {cam}")
-    return path, data
+    return path, data, key_lines
 
 
 def read_camera(yaml_path, cam: str = "cam0") -> CameraCalibration:
     """One camera (``cam0`` = left, ``cam1`` = right) of a camchain YAML, as :func:`read_camchain` reads it;
     the other camera need not be there (a monocular calibration)."""
-    path, data = _camchain_mapping(yaml_path, (cam,))
-    return _camera_from_yaml(data[cam], cam, str(path))
+    path, data, key_lines = _camchain_lines(yaml_path, (cam,))
+    return _camera_from_yaml(data[cam], cam, str(path), key_lines)
 
 
 def is_calib_txt(path) -> bool:
@@ -1176,9 +1198,9 @@ def read_camchain(yaml_path) -> StereoCalibration:
     Other keys (T_cam_imu, rostopic, ...) are kept in ``CameraCalibration.extras``. A ``T_cn_cnm1`` that
     disagrees with the rectification (:func:`extrinsics_mismatch`) gives a :class:`CalibrationWarning`.
     """
-    path, data = _camchain_mapping(yaml_path, ("cam0", "cam1"))
-    left = _camera_from_yaml(data["cam0"], "cam0", str(path))
-    right = _camera_from_yaml(data["cam1"], "cam1", str(path))
+    path, data, key_lines = _camchain_lines(yaml_path, ("cam0", "cam1"))
+    left = _camera_from_yaml(data["cam0"], "cam0", str(path), key_lines)
+    right = _camera_from_yaml(data["cam1"], "cam1", str(path), key_lines)
     if left.resolution != right.resolution:
         raise CalibrationError(f"{path}: mismatched resolution cam0 {left.resolution} vs cam1 "
                                f"{right.resolution}")

@@ -592,19 +592,37 @@ def test_a_flow_list_may_start_on_the_line_after_its_key(tmp_path):
 @pytest.mark.parametrize("edit, message", [
     (("intrinsics: [226.38018519795807, 226.15002947047415, 173.6470807871759, 133.73271487507847]",
       "intrinsics: 226.38018519795807, 226.15002947047415]"),
-     r"cam0: intrinsics: expected \(fx, fy, cx, cy\), .* got '226.38018519795807, 226.15002947047415\]'"),
+     r"cam0: intrinsics: expected \(fx, fy, cx, cy\), .* got '226.38018519795807, 226.15002947047415\]' \(line 12\)$"),
     (("intrinsics: [226.38018519795807, 226.15002947047415, 173.6470807871759, 133.73271487507847]",
-      "intrinsics: 5"), r"cam0: intrinsics: expected \(fx, fy, cx, cy\), .* got 5$"),
+      "intrinsics: 5"), r"cam0: intrinsics: expected \(fx, fy, cx, cy\), .* got 5 \(line 12\)$"),
     (("resolution: [346, 260]\n  rostopic", "resolution:\n  rostopic"),
-     r"cam0: resolution: expected \(W, H\) positive whole numbers, got None$"),
+     r"cam0: resolution: expected \(W, H\) positive whole numbers, got None \(line 13\)$"),
     (("resolution: [346, 260]\n  rostopic", "resolution: 346\n  rostopic"),
-     r"cam0: resolution: expected \(W, H\) positive whole numbers, got 346$"),
+     r"cam0: resolution: expected \(W, H\) positive whole numbers, got 346 \(line 13\)$"),
 ])
 def test_a_camera_value_of_the_wrong_kind_is_named(tmp_path, edit, message):
     """tuple() of the intrinsics and resolution as read: a number or nothing there was "cam0: 'int' object is not
     iterable" (or 'NoneType'), naming no key, and a string (a list missing its '[') was taken apart into its
     characters ('2', '2', '6', '.', ...)."""
     path = tmp_path / "camchain-kind.yaml"
+    path.write_text(KALIBR_SAMPLE.replace(*edit, 1))
+    with pytest.raises(CalibrationError, match=rf"^{re.escape(str(path))}: {message}"):
+        read_camchain(path)
+
+
+@pytest.mark.parametrize("edit, message", [
+    (("- [0.0, 0.0, 1.0, 0.0]\n# right", "- [0.0, 0.0, 1.0]\n# right"), r"cam0: projection_matrix: .* \(line 20\)$"),
+    (("  distortion_model: equidistant\n  intrinsics: [226.0", "  distortion_model: fov\n  intrinsics: [226.0"),
+     r"cam1: distortion_model: 'fov' is not supported .* \(line 33\)$"),
+    (("    - [0.0, 0.0, 0.0, 1.0]\n", "    - [0.0, 0.0, 1.0]\n"), r"cam1: T_cn_cnm1: expected .* \(line 26\)$"),
+    (("  camera_model: pinhole", "  camera_model: omni"), r"cam0: camera_model 'omni' is not supported .* \(line 8\)$"),
+    (("  intrinsics: [226.0181418548734, 225.7869434267677, 174.5433576736815, 124.21627572590607]\n", ""),
+     r"missing key cam1/intrinsics \(line 25\)$"),
+])
+def test_a_camera_value_error_names_its_line(tmp_path, edit, message):
+    """A value the parser read but the camera refused was named by file, camera and key, not by line (the parser's
+    own errors were); a missing key now names its camera's line."""
+    path = tmp_path / "camchain-line.yaml"
     path.write_text(KALIBR_SAMPLE.replace(*edit, 1))
     with pytest.raises(CalibrationError, match=rf"^{re.escape(str(path))}: {message}"):
         read_camchain(path)

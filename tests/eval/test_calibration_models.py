@@ -184,7 +184,7 @@ def test_a_kalibr_radtan_camchain_reads_and_writes_back(tmp_path):
     path.write_text(KALIBR_RADTAN.replace("distortion_coeffs: [-0.3971, 0.1812, 0.00062, -0.00041]",
                                           "distortion_coeffs: [-0.3971, 0.1812, 0.00062]"))
     with pytest.raises(CalibrationError, match=rf"{path}: cam0: distortion_coeffs: the 'radtan' distortion model "
-                                               r"takes 4 coefficients .* got 3$"):
+                                               r"takes 4 coefficients .* got 3 \(line 4\)$"):
         read_camera(path)
     path.write_text(KALIBR_RADTAN.replace("camera_model: pinhole", "camera_model: omni"))
     with pytest.raises(CalibrationError, match=rf"{path}: cam0: camera_model 'omni' is not supported \(only "
