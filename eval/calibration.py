@@ -1217,16 +1217,30 @@ def _fmt(v) -> str:
     return repr(float(v))
 
 
+def _plain(v):
+    """``v`` with numpy arrays and scalars as Python lists and scalars (what the parser reads back): str() of an
+    array was written as a string ('[1. 0.]', or a line break for a 2-D one), of an np.bool_ as the string 'True'."""
+    if isinstance(v, (np.ndarray, np.generic)):
+        return v.tolist()
+    if isinstance(v, (list, tuple)):
+        return [_plain(x) for x in v]
+    return v
+
+
 def _yaml_scalar(v) -> str:
+    v = _plain(v)
     if v is None:
         return "null"
     if isinstance(v, bool):
         return "true" if v else "false"
-    if isinstance(v, (int, np.integer, float, np.floating)):
+    if isinstance(v, (int, float)):
         return _fmt(v)
-    if isinstance(v, (list, tuple)):
+    if isinstance(v, list):
         return "[" + ", ".join(_yaml_scalar(x) for x in v) + "]"
-    text = str(v)
+    if not isinstance(v, str):  # (str() of a dict, a set, a Path ... was written, and read back, as a string)
+        raise CalibrationError(f"cannot write a {type(v).__name__} ({v!r}): a camchain holds numbers, strings, "
+                               "booleans, null and lists of them")
+    text = v
     if "\n" in text or "\r" in text:  # (written, it split the line: a camchain read_camchain refuses)
         raise CalibrationError(f"cannot write the string {text!r} (it holds a line break)")
     if _scalar(text) != text or any(c in text for c in ":#[],'\"") or text != text.strip():
@@ -1251,16 +1265,18 @@ def _yaml_camera(cam: CameraCalibration) -> list[str]:
     extras = dict(cam.extras)
     out.append(f"  camera_model: {_yaml_scalar(extras.pop('camera_model', 'pinhole'))}")
     for key, value in extras.items():
-        if isinstance(value, (list, tuple)) and value and all(isinstance(r, (list, tuple)) for r in value):
-            out.append(f"  {key}:")
-            for row in value:
-                out.append("  - [" + ", ".join(_yaml_scalar(v) for v in row) + "]")
-        elif isinstance(value, (list, tuple)):
-            out.append(f"  {key}: [" + ", ".join(_yaml_scalar(v) for v in value) + "]")
-        elif isinstance(value, dict):
+        value = _plain(value)
+        if isinstance(value, dict):
             raise CalibrationError(f"extras[{key!r}]: nested mappings cannot be written")
-        else:
-            out.append(f"  {key}: {_yaml_scalar(value)}")
+        try:
+            if isinstance(value, list) and value and all(isinstance(r, list) for r in value):
+                out.append(f"  {key}:")
+                for row in value:
+                    out.append("  - " + _yaml_scalar(row))
+            else:
+                out.append(f"  {key}: {_yaml_scalar(value)}")
+        except CalibrationError as exc:
+            raise CalibrationError(f"extras[{key!r}]: {exc}") from None
     out.append("  distortion_coeffs: [" + ", ".join(_fmt(v) for v in cam.distortion_coeffs) + "]")
     out.append(f"  distortion_model: {cam.distortion_model}")
     out.append("  intrinsics: [" + ", ".join(_fmt(v) for v in cam.intrinsics) + "]")

@@ -626,3 +626,22 @@ def test_a_camera_value_error_names_its_line(tmp_path, edit, message):
     path.write_text(KALIBR_SAMPLE.replace(*edit, 1))
     with pytest.raises(CalibrationError, match=rf"^{re.escape(str(path))}: {message}"):
         read_camchain(path)
+
+
+def test_write_camchain_writes_numpy_extras_as_lists_and_refuses_other_objects(tmp_path):
+    """str() of a numpy array in extras was written: a 1-D T read back as the string '[1. 0.]', a 2-D one (a
+    T_cam_imu as np.eye(4)) was refused as 'a string with a line break'; an np.bool_ read back as the string 'True';
+    a dict inside a list or a set was written, and read back, as its str()."""
+    T = np.eye(4)
+    T[:3, 3] = (0.1, -0.2, 1e-5)
+    extras = {"T_cam_imu": T, "cam_overlaps": np.array([1]), "flag": np.bool_(True), "t": np.float32(0.25),
+              "mixed": [np.int64(3), np.array([1.5, 2.0])]}
+    left = dataclasses.replace(MVSEC_INDOOR_FLYING_LEFT, extras=extras)
+    back = read_camchain(write_camchain(tmp_path / "c.yaml", StereoCalibration(left, MVSEC_INDOOR_FLYING_RIGHT)))
+    assert back.left.extras == {"camera_model": "pinhole", "T_cam_imu": T.tolist(), "cam_overlaps": [1], "flag": True,
+                                "t": 0.25, "mixed": [3, [1.5, 2.0]]}
+    for bad, kind in (([{"a": 1}], "dict"), ({1, 2}, "set"), (object(), "object")):
+        left = dataclasses.replace(MVSEC_INDOOR_FLYING_LEFT, extras={"x": bad})
+        with pytest.raises(CalibrationError, match=rf"^extras\['x'\]: cannot write a {kind} "):
+            write_camchain(tmp_path / "d.yaml", StereoCalibration(left, MVSEC_INDOOR_FLYING_RIGHT))
+    assert not (tmp_path / "d.yaml").exists()
