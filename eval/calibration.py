@@ -1252,6 +1252,13 @@ def _yaml_scalar(v) -> str:
     return text
 
 
+#: The keys :func:`write_camchain` writes an ``extras`` key as it is (read back as itself), and those it writes
+#: from the camera's own fields
+_EXTRAS_KEY = re.compile(r"[A-Za-z0-9_]([A-Za-z0-9_./ -]*[A-Za-z0-9_./-])?")
+_WRITTEN_KEYS = frozenset({"T_cn_cnm1", "distortion_coeffs", "distortion_model", "intrinsics",
+                           "rectification_matrix", "projection_matrix", "resolution"})
+
+
 def _yaml_camera(cam: CameraCalibration) -> list[str]:
     out = []
 
@@ -1265,6 +1272,12 @@ def _yaml_camera(cam: CameraCalibration) -> list[str]:
     extras = dict(cam.extras)
     out.append(f"  camera_model: {_yaml_scalar(extras.pop('camera_model', 'pinhole'))}")
     for key, value in extras.items():
+        if not isinstance(key, str) or not _EXTRAS_KEY.fullmatch(key) or key in _WRITTEN_KEYS:
+            # (written as it was, 'a: b' read back as key 'a', '#a' as a comment, ' a' as bad indentation, and
+            # 'intrinsics' as a duplicate key)
+            raise CalibrationError(f"extras[{key!r}]: cannot be written as a camchain key (letters, digits, "
+                                   f"'_' '.' '-' '/' and inner spaces, starting with a letter, digit or '_'; none of "
+                                   f"{', '.join(sorted(_WRITTEN_KEYS))})")
         value = _plain(value)
         if isinstance(value, dict):
             raise CalibrationError(f"extras[{key!r}]: nested mappings cannot be written")

@@ -645,3 +645,20 @@ def test_write_camchain_writes_numpy_extras_as_lists_and_refuses_other_objects(t
         with pytest.raises(CalibrationError, match=rf"^extras\['x'\]: cannot write a {kind} "):
             write_camchain(tmp_path / "d.yaml", StereoCalibration(left, MVSEC_INDOOR_FLYING_RIGHT))
     assert not (tmp_path / "d.yaml").exists()
+
+
+def test_write_camchain_refuses_extras_keys_that_would_read_back_otherwise(tmp_path):
+    """An extras key was written as it was: 'a: b' read back as key 'a' holding 'b: 1', '#a' as a comment (the key
+    gone), ' a' as 'unexpected indentation' and 'intrinsics' as a duplicate key: files read_camchain reads
+    otherwise or not at all."""
+    for key in ("a: b", "#a", " a", "a ", "- a", "intrinsics", "T_cn_cnm1", "", 3):
+        left = dataclasses.replace(MVSEC_INDOOR_FLYING_LEFT, extras={key: 1})
+        with pytest.raises(CalibrationError, match=rf"^extras\[{re.escape(repr(key))}\]: cannot be written as a "
+                                                   "camchain key"):
+            write_camchain(tmp_path / "c.yaml", StereoCalibration(left, MVSEC_INDOOR_FLYING_RIGHT))
+        assert not (tmp_path / "c.yaml").exists()
+    extras = {"rostopic": "/davis/left/image_raw", "T_cam_imu": [[1.0]], "timeshift_cam_imu": 0.0, "a.b/c-d": 1,
+              "my key": 2}
+    left = dataclasses.replace(MVSEC_INDOOR_FLYING_LEFT, extras=extras)
+    back = read_camchain(write_camchain(tmp_path / "c.yaml", StereoCalibration(left, MVSEC_INDOOR_FLYING_RIGHT)))
+    assert back.left.extras == {"camera_model": "pinhole", **extras}
