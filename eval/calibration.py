@@ -797,8 +797,10 @@ def read_rectification_maps(folder, scene: str, *,
     if any(right_present) and not all(right_present):
         missing = paths[("right", "x" if not right_present[0] else "y")]
         raise CalibrationError(f"{missing}: rectification map not found (its partner exists)")
+    shape = None if sensor_size is None else _whole_size(sensor_size)
+    if sensor_size is not None and shape is None:  # (int() truncated (259.6, 346) to 259 x 346, read True as 1)
+        raise CalibrationError(f"sensor_size must be (H, W), two positive whole numbers, got {sensor_size!r}")
     maps = {key: _read_map(p) for key, p in paths.items() if p.is_file()}
-    shape = sensor_size if sensor_size is None else (int(sensor_size[0]), int(sensor_size[1]))
     for key, arr in maps.items():
         if shape is None:
             shape = arr.shape

@@ -662,3 +662,13 @@ def test_write_camchain_refuses_extras_keys_that_would_read_back_otherwise(tmp_p
     left = dataclasses.replace(MVSEC_INDOOR_FLYING_LEFT, extras=extras)
     back = read_camchain(write_camchain(tmp_path / "c.yaml", StereoCalibration(left, MVSEC_INDOOR_FLYING_RIGHT)))
     assert back.left.extras == {"camera_model": "pinhole", **extras}
+
+
+def test_read_rectification_maps_refuses_a_fractional_sensor_size(tmp_path):
+    """int() truncated sensor_size: maps of 3 x 4 passed the check against a sensor of (3.7, 4.2), and (True, 4) was
+    1 x 4; a string was a bare ValueError."""
+    write_rectification_maps(tmp_path, "s", np.zeros((3, 4)), np.ones((3, 4)))
+    for bad in ((3.7, 4.2), (True, 4), ("3", "4"), (3, 4, 1), (0, 4)):
+        with pytest.raises(CalibrationError, match=r"sensor_size must be \(H, W\), two positive whole numbers"):
+            read_rectification_maps(tmp_path, "s", sensor_size=bad)
+    assert read_rectification_maps(tmp_path, "s", sensor_size=(np.int64(3), 4.0)).left_y.shape == (3, 4)
