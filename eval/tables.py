@@ -17,7 +17,9 @@ fields it uses (written by the evaluation runner)::
      "depth": {"10": float, "20": float, "30": float}}      # optional, metres (null: no frame scored, "-")
 
 ``method`` defaults to the folder name holding the file; ``sequence_metrics`` may be absent in an
-egomotion- or depth-only file.
+egomotion- or depth-only file. A method's egomotion files must state one ``arre_norm`` (or all none): its
+row's ARRE cells are captioned in one norm, and two are refused naming both files rather than converted (a
+number in the table is the file's own).
 """
 
 from __future__ import annotations
@@ -328,6 +330,11 @@ _RENAME = ("; give the evaluations different method names (`cmax evaluate --meth
            "the metrics file's 'method'), or pass only one of them")
 
 
+def _norm_said(norm) -> str:
+    """How a metrics file's ``arre_norm`` is named in a message."""
+    return f"ARRE norm {norm!r}" if norm is not None else "no ARRE norm"
+
+
 def _windows_evaluated(data: dict) -> int | None:
     """The windows a metrics file's evaluation went over (its flow figures' count, scored or not), less those
     outside the sequence's evaluated section (``section``: the protocol leaves them out, they are no gap in a
@@ -400,6 +407,7 @@ def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Resu
     depth: dict[str, DepthRow] = {}
     seen: dict[tuple, Path] = {}
     protocols: dict[str, Path] = {}
+    norm_from: dict[str, Path] = {}  # (the file each egomotion row's ARRE norm was first read from)
     for path in files:
         try:
             data = json.loads(path.read_text())
@@ -443,7 +451,18 @@ def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Resu
                 if key in seen:
                     raise TableError(f"{path}: egomotion of {method} / {seq} already given by {seen[key]}{_RENAME}")
                 seen[key] = path
-                row_e = ego.setdefault(method, EgomotionRow(method, arre_norm=e.get("arre_norm")))
+                norm = e.get("arre_norm")
+                row_e = ego.setdefault(method, EgomotionRow(method, arre_norm=norm))
+                # a row's ARRE cells share the one norm its caption states (that of the first file read was
+                # stated for all: a later file's frobenius ARRE, sqrt(2) x the angle, was labelled an angle)
+                first = norm_from.setdefault(method, path)
+                if norm != row_e.arre_norm:
+                    raise TableError(f"{path}: egomotion of {method} / {seq} states {_norm_said(norm)}, while "
+                                     f"{first} states {_norm_said(row_e.arre_norm)}; a row's ARRE is in one norm "
+                                     "(a frobenius ARRE is sqrt(2) x the angle's): re-evaluate both with one cmax "
+                                     "evaluate (it writes 'angle'), state the norm in the metrics file's "
+                                     "egomotion/arre_norm, or give the evaluations different method names "
+                                     "(`cmax evaluate --method NAME`)")
                 name = "rotation" if rotation_only else "egomotion"
                 row_e.results[seq] = (None if rotation_only else _real(e["arpe_deg"], f"{path}: {name}/arpe_deg"),
                                       _real(e["arre_rad"], f"{path}: {name}/arre_rad"))

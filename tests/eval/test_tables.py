@@ -278,3 +278,30 @@ def test_bool_settings_must_be_bools(tmp_path):
     with pytest.raises(TableError, match=r"^include_published must be True or False, got 'yes'"):
         tables_from_dirs([tmp_path / "a"], include_published="yes")
     assert "(published)" not in tables_from_dirs([tmp_path / "a"], include_published=False)
+
+
+def test_a_row_of_two_arre_norms_is_refused_naming_both_files(tmp_path):
+    """A method's row took the ARRE norm of the first metrics file read: a later file's frobenius ARRE (sqrt(2) x
+    the angle) was captioned as an angle. Two norms in one row are refused naming both files; one is read."""
+    ego = {"arpe_deg": 9.0, "arre_rad": 0.01}
+    write(tmp_path / "a", method="cmax", sequence="outdoor_day1", egomotion=dict(ego, arre_norm="angle"))
+    write(tmp_path / "b", method="cmax", sequence="outdoor_day2", egomotion=dict(ego, arre_norm="frobenius"))
+    with pytest.raises(TableError, match=r"b/metrics\.json: egomotion of cmax / outdoor_day2 states ARRE norm "
+                                         r"'frobenius', while \S*a/metrics\.json states ARRE norm 'angle'; a row's "
+                                         r"ARRE is in one norm"):
+        load_results([tmp_path])
+    # a file that states no norm beside one that does: the caption would state the one for both
+    write(tmp_path / "b", method="cmax", sequence="outdoor_day2", egomotion=ego)
+    with pytest.raises(TableError, match=r"b/metrics\.json: .* states no ARRE norm, while \S*a/metrics\.json "
+                                         r"states ARRE norm 'angle'"):
+        load_results([tmp_path])
+    # a rotation-only file (no ARPE) in the other norm is refused alike
+    write(tmp_path / "b", method="cmax", sequence="outdoor_day2", rotation={"arre_rad": 0.01, "arre_norm": "frobenius"})
+    with pytest.raises(TableError, match="states ARRE norm 'frobenius', while"):
+        load_results([tmp_path])
+    # one norm in the row, or two norms in two rows (each captioned with its own): read
+    write(tmp_path / "b", method="cmax", sequence="outdoor_day2", egomotion=dict(ego, arre_norm="angle"))
+    assert [r.arre_norm for r in load_results([tmp_path]).egomotion] == ["angle"]
+    write(tmp_path / "b", method="net", sequence="outdoor_day1", egomotion=dict(ego, arre_norm="frobenius"))
+    res = load_results([tmp_path])
+    assert "cmax: angle; net: frobenius." in egomotion_table(res.egomotion)
