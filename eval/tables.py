@@ -14,7 +14,9 @@ fields it uses (written by the evaluation runner)::
      "sequence_metrics": {"aee": float, "outlier_pct": float, ...},
      "egomotion": {"arpe_deg": float, "arre_rad": float, "arre_norm": "angle" | "frobenius"},  # optional
      "rotation": {"arre_rad": float, ...},                 # instead (a rotation-only result): ARPE "-"
-     "depth": {"10": float, "20": float, "30": float}}      # optional, metres (null: no frame scored, "-")
+     "depth": {"10": float, "20": float, "30": float},      # optional, metres (null: no frame scored, "-")
+     "depth_details": {"per_threshold": {"10": {"n_frames": int, ...}, ...},  # optional: windows scored
+                       "skipped": {"nonfinite_prediction_10m": int, ...}}}
 
 ``method`` defaults to the folder name holding the file; ``sequence_metrics`` may be absent in an
 egomotion- or depth-only file. A method's egomotion files must state one ``arre_norm`` (or all none): its
@@ -95,22 +97,28 @@ class EgomotionRow:
     coverage: dict = field(default_factory=dict)
 
 
-def _coverage_note(partial: list[str]) -> str:
-    """The caption's sentence on cells that average over fewer windows than were evaluated."""
+#: what :func:`_coverage_note` says is left out of a cell, by default (the flow and egomotion cells)
+_LEFT_OUT = "a flagged window, or one the metric cannot score, is left out; scored / evaluated"
+
+
+def _coverage_note(partial: list[str], left_out: str = _LEFT_OUT) -> str:
+    """The caption's sentence on cells that average over fewer windows than were evaluated; ``left_out`` says
+    which windows a cell leaves out and what the counts are."""
     if not partial:
         return ""
-    return (" Cells over part of the windows (a flagged window, or one the metric cannot score, is left "
-            "out; scored / evaluated): " + "; ".join(partial) + ".")
+    return f" Cells over part of the windows ({left_out}): " + "; ".join(partial) + "."
 
 
 @dataclass
 class DepthRow:
-    """``results[sequence] = {threshold_m: mean_error_m}``."""
+    """``results[sequence] = {threshold_m: mean_error_m}``; ``coverage[sequence] = {threshold_m: (windows scored,
+    windows evaluated)}`` where the metrics file says."""
 
     method: str
     results: dict = field(default_factory=dict)
     published: bool = False
     skipped: dict = field(default_factory=dict)  # {sequence: {threshold: frames left out (non-finite prediction)}}
+    coverage: dict = field(default_factory=dict)
 
 
 _FLOW_PUB = {
@@ -293,9 +301,11 @@ def egomotion_table(rows: Iterable[EgomotionRow], fmt: str = "markdown", include
 def depth_table(rows: Iterable[DepthRow], fmt: str = "markdown", include_published: bool = False, *,
                 sequences: Sequence[str] = DEPTH_SEQUENCES,
                 thresholds: Sequence[int] = DEPTH_THRESHOLDS) -> str:
-    """Mean depth error (m) at each threshold per sequence, a row per method."""
+    """Mean depth error (m) at each threshold per sequence, a row per method; the caption names the frames a
+    non-finite prediction left out and, as the flow's and egomotion's, the cells over fewer windows than were
+    evaluated (:attr:`DepthRow.coverage`)."""
     rows = list(rows) + (list(PUBLISHED_DEPTH) if flag("include_published", include_published, TableError) else [])
-    body, partial = [], []
+    body, partial, gaps = [], [], []
     for r in rows:
         cells = [_label(r.method, r.published)]
         for seq in sequences:
@@ -304,12 +314,24 @@ def depth_table(rows: Iterable[DepthRow], fmt: str = "markdown", include_publish
             left_out = {c: n for c, n in r.skipped.get(seq, {}).items() if n and c in thresholds}
             if left_out:
                 partial.append(f"{r.method}, {seq}: " + ", ".join(f"{n} at {c} m" for c, n in sorted(left_out.items())))
+            # the thresholds of a figure over fewer windows than were evaluated, grouped by their counts
+            short: dict[tuple, list] = {}
+            for c in thresholds:
+                n, total = r.coverage.get(seq, {}).get(c, (0, 0))
+                if by_thr.get(c) is not None and n < total:
+                    short.setdefault((n, total), []).append(str(c))
+            if short:
+                gaps.append(f"{r.method}, {seq}: " + ", ".join(f"{n} / {total} at {', '.join(cs)} m"
+                                                              for (n, total), cs in short.items()))
         body.append(cells)
     caption = "Average depth error in metres over pixels with events and GT below the threshold."
     if partial:
         caption += (" Frames left out of a cell because the prediction is not finite (NaN or -inf; an infinite "
                     "depth is scored at the 30 m cap since 2026-12-15, left out before) on "
                     "a pixel it scores: " + "; ".join(partial) + ".")
+    caption += _coverage_note(gaps, "a flagged window, one without a GT depth frame near its start or without "
+                                    "events, one without an event pixel of GT depth below the threshold, or one "
+                                    "whose prediction is not finite there, is left out; scored / evaluated")
     return _render([(s, len(thresholds)) for s in sequences], [f"{c} m" for c in thresholds] * len(sequences),
                    [(None, body)], fmt, caption)
 
@@ -484,6 +506,13 @@ def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Resu
                 skipped = (data.get("depth_details") or {}).get("skipped") or {}
                 row_d.skipped[seq] = {int(k[len("nonfinite_prediction_"):-1]): int(n) for k, n in skipped.items()
                                       if k.startswith("nonfinite_prediction_") and k.endswith("m")}
+                # the windows each threshold's figure averages (cmax evaluate's per_threshold n_frames) of those
+                # evaluated, as the flow's and egomotion's cells (a file without the counts: no note)
+                per_thr = (data.get("depth_details") or {}).get("per_threshold") or {}
+                total = _windows_evaluated(data)
+                if total is not None:
+                    row_d.coverage[seq] = {int(float(c)): (int(v["n_frames"]), total) for c, v in per_thr.items()
+                                           if v.get("n_frames") is not None}
         except TableError:
             raise
         except (AttributeError, KeyError, TypeError, ValueError) as exc:  # a field of the wrong kind

@@ -851,6 +851,33 @@ def test_gt_depth_times_that_cannot_be_matched_are_refused_and_one_frame_is_matc
     m = run(seq, pred, tmp_path / "near")
     assert m["depth"]["10"] == pytest.approx(0.5) and m["depth_details"]["per_threshold"]["10"]["n_frames"] == 1
 
+
+def test_depth_windows_without_a_gt_depth_frame_near_are_stated_by_the_tables(seq, tmp_path):
+    """What cmax evaluate writes of the depth windows it scores (depth_details per_threshold n_frames, beside the
+    windows and the section) is enough for the depth table's coverage note: a GT depth frame near the first
+    window alone scores 1 of the 16, and the table says so (it said nothing, the cell read as over all 16)."""
+    import h5py
+
+    from eval.tables import depth_table, load_results
+
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V,
+                     extras={"depth_m": np.full((16, H, W), 5.5, np.float32)})
+    full = run(seq, pred, tmp_path / "full")
+    assert all(v["n_frames"] == 16 for v in full["depth_details"]["per_threshold"].values())
+    assert "part of the windows" not in depth_table(load_results([tmp_path / "full"]).depth,
+                                                    sequences=(full["sequence"],))
+    with h5py.File(seq["gt"], "r+") as f:
+        depth = f["davis/left/depth_image_rect"][:1]
+        for key, value in (("davis/left/depth_image_rect_ts", np.array([full["windows"][0]["t0_s"]])),
+                           ("davis/left/depth_image_rect", depth)):
+            del f[key]
+            f[key] = value
+    m = run(seq, pred, tmp_path / "near", method="near")
+    assert m["depth_details"]["skipped"] == {"no_gt_depth_or_events": 15}
+    text = depth_table(load_results([tmp_path / "near"]).depth, sequences=(m["sequence"],))
+    assert f"near, {m['sequence']}: 1 / 16 at 10, 20, 30 m." in text
+
+
 def test_gt_flow_times_that_repeat_or_hold_a_nan_are_refused(seq, tmp_path):
     """GT flow times that repeat (every window was outside_gt: "no window could be scored", the file unnamed) or
     hold a NaN (the windows near it were scored against the wrong GT flow, silently) are an EvaluationError naming

@@ -305,3 +305,41 @@ def test_a_row_of_two_arre_norms_is_refused_naming_both_files(tmp_path):
     write(tmp_path / "b", method="net", sequence="outdoor_day1", egomotion=dict(ego, arre_norm="frobenius"))
     res = load_results([tmp_path])
     assert "cmax: angle; net: frobenius." in egomotion_table(res.egomotion)
+
+
+def test_depth_cells_over_part_of_the_windows_are_stated(tmp_path):
+    """The depth table said only which frames a non-finite prediction left out: a cell over the few windows that
+    had a GT depth frame near and events (cmax evaluate's depth_details per_threshold n_frames) read as one over
+    all of them. It now has the flow's and egomotion's coverage note, per threshold; without the counts (an
+    older or hand-written file), or with every window scored, no note."""
+    def entry(method, n_frames, **extra):
+        return dict(method=method, sequence="outdoor_day1", depth={"10": 2.0, "20": 3.0, "30": None},
+                    depth_details={"per_threshold": {c: {"error_m": 1.0, "n_frames": n, "n_empty": 16 - n}
+                                                     for c, n in zip(("10", "20", "30"), n_frames, strict=True)},
+                                   "skipped": {"no_gt_depth_or_events": 4}}, **extra)
+
+    flow = {"sequence_metrics": {"aee": 0.5, "outlier_pct": 1.0, "n_windows": 16, "n_windows_total": 16}, "dt": 1}
+    write(tmp_path / "a", **entry("gappy", (12, 10, 0), **flow))
+    write(tmp_path / "b", **entry("full", (16, 16, 16), **flow))
+    # windows and section (as cmax evaluate writes them): those outside the section are not counted
+    windows = [{"k": k, "t0_s": float(k), "t1_s": k + 1.0} for k in range(20)]
+    write(tmp_path / "c", **entry("sectioned", (16, 16, 12)), windows=windows,
+          section={"t_start_s": 2.0, "t_end_s": 18.0})
+    write(tmp_path / "d", **entry("old", (12, 12, 12), **flow))
+    old = json.loads((tmp_path / "d" / "metrics.json").read_text())
+    del old["depth_details"]["per_threshold"]
+    (tmp_path / "d" / "metrics.json").write_text(json.dumps(old))
+    res = load_results([tmp_path])
+    assert res.depth[0].coverage == {"outdoor_day1": {10: (12, 16), 20: (10, 16), 30: (0, 16)}}
+    text = depth_table(res.depth)
+    assert ("Cells over part of the windows (a flagged window, one without a GT depth frame near its start or "
+            "without events, one without an event pixel of GT depth below the threshold, or one whose prediction "
+            "is not finite there, is left out; scored / evaluated): gappy, outdoor_day1: 12 / 16 at 10 m, "
+            "10 / 16 at 20 m, 0 / 16 at 30 m; sectioned, outdoor_day1: 12 / 16 at 30 m.") in text
+    assert "full, outdoor" not in text and "old, outdoor" not in text
+    same = DepthRow("m", {"outdoor_day1": {10: 1.0, 20: 1.0, 30: 1.0}},
+                    coverage={"outdoor_day1": {10: (9, 16), 20: (9, 16), 30: (9, 16)}})
+    assert "m, outdoor_day1: 9 / 16 at 10, 20, 30 m." in depth_table([same])
+    # a figure the file does not hold ("-") has no count to state
+    assert "part of the windows" not in depth_table([DepthRow("m", {}, coverage=same.coverage)])
+    assert "part of the windows" not in depth_table(res.depth[1:2] + res.depth[3:])
