@@ -21,6 +21,13 @@ A sample (dict): ``volume`` (B, h, w) float32; ``x``, ``y`` (n,) float32 crop co
 ``file_index``, ``start`` ints. :func:`collate_event_windows` concatenates the events of a batch and
 adds ``offsets`` (B + 1,), the layout the loss op expects.
 
+Rectified events (``rectify_maps``: DSEC's ``rectify_map.h5`` of each ``events.h5``, ``cmax train --rectify-map``):
+a sample's N raw events are rectified first by :func:`dsec_rectification`, the very function ``cmax predict
+--rectify-map`` passes its inputs through (:func:`learned.predict.network_input`): each raw pixel to its rectified
+(x, y), the events the map sends beyond the rectified image (of the sensor's size; more than half a pixel past its
+border) dropped. The crop, the volume's span ``[t0, t1]`` (the first and last of the events the map kept) and
+``tau`` are then taken of those, as predict takes them, so the network trains on the inputs it is fed on DSEC.
+
 Bad event values: each file's events are checked at evenly spaced rows as the dataset opens it
 (:func:`check_event_sample`: a file wrong throughout is refused before a run writes anything, without
 reading a long recording up front), and every window as it is read (:meth:`cmax.mvsec.MvsecData.events`:
@@ -36,6 +43,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Sequence
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -50,7 +58,8 @@ from ._checks import image_size, is_count
 from .ops import offsets_from_sizes
 from .volume import event_volume
 
-__all__ = ["EventWindowDataset", "check_event_sample", "collate_event_windows", "open_event_file"]
+__all__ = ["EventWindowDataset", "check_event_sample", "collate_event_windows", "dsec_rectification",
+           "open_event_file"]
 
 #: Events read from each data file as a dataset opens it (evenly spaced; the first and the last among them).
 SAMPLE_CHECK_EVENTS = 65
@@ -64,6 +73,21 @@ def open_event_file(path: str | os.PathLike, camera: str = "left"):
     from cmax.dsec import DsecEvents, is_dsec_file
 
     return DsecEvents(path) if is_dsec_file(path) else MvsecData(path, camera)
+
+
+def dsec_rectification(map_path: str | os.PathLike, sensor_size: tuple[int, int]):
+    """``rectify(events) -> events``: the rectification by DSEC's ``rectify_map.h5``
+    (:func:`cmax.dsec.read_rectify_map`) of raw events on a sensor of ``sensor_size`` (H, W), by
+    :func:`eval.calibration.rectify_events`: coordinates rectified, the events beyond the rectified image (the
+    map's, i.e. the sensor's, size; more than half a pixel past its border) dropped. The one rectification of the
+    flow network's inputs: ``cmax predict --rectify-map`` and training on rectified events
+    (:class:`EventWindowDataset`'s ``rectify_maps``) both call it. :class:`cmax.dsec.DsecFormatError` for a map
+    file that cannot be read or is not of ``sensor_size``."""
+    from cmax.dsec import read_rectify_map
+    from eval.calibration import rectify_events
+
+    map_x, map_y = read_rectify_map(map_path, tuple(int(v) for v in sensor_size))
+    return partial(rectify_events, map_x=map_x, map_y=map_y)
 
 
 def check_event_sample(data: MvsecData, count: int = SAMPLE_CHECK_EVENTS) -> None:
@@ -111,22 +135,39 @@ class EventWindowDataset(Dataset):
             pixels, cropped and mirrored with the sample (no ground truth: the classical solver's
             estimate, used to bootstrap training; see :func:`learned.losses.teacher_loss`). With
             ``random_start`` a sample starts up to one window after window k; it takes window k's flow.
+            With ``rectify_maps``, the teacher's flows must be on the rectified image too (``cmax solve DATA
+            --rectify-map MAP --window-events num_events``: the result's ``flow_grid = "rectified"``).
+        rectify_maps: optional, one DSEC ``rectify_map.h5`` per data file (same order; DSEC gives one per sequence),
+            each data file then a DSEC ``events.h5`` whose samples are rectified by its map
+            (:func:`dsec_rectification`; the module docstring), on the rectified image of the sensor's size.
 
     Raises:
         FileNotFoundError: a file does not exist.
         ValueError: a file with fewer than ``num_events`` events; a crop larger than a sensor; bad
-            arguments. (cmax.mvsec.MvsecFormatError, a ValueError, for a file that is not MVSEC-format.)
+            arguments; a rectify map that is not one per data file, not of its events' sensor size, or given for
+            an MVSEC-format file. (cmax.mvsec.MvsecFormatError, a ValueError, for a file that is not MVSEC-format.)
     """
 
     def __init__(self, files: str | os.PathLike | Sequence[str | os.PathLike], num_events: int = 30000,
                  crop: tuple[int, int] = (256, 256), num_bins: int = 9, seed: int = 0, camera: str = "left",
                  random_crop: bool = False, random_start: bool = False, random_flip: bool = False,
-                 teacher_files: Sequence[str | os.PathLike] | None = None) -> None:
+                 teacher_files: Sequence[str | os.PathLike] | None = None,
+                 rectify_maps: Sequence[str | os.PathLike] | None = None) -> None:
         if isinstance(files, (str, os.PathLike)):
             files = [files]
         self.files = [Path(f) for f in files]
         if not self.files:
             raise ValueError("EventWindowDataset needs at least one file")
+        self.rectify_maps = None
+        if rectify_maps is not None:
+            if isinstance(rectify_maps, (str, os.PathLike)):
+                rectify_maps = [rectify_maps]
+            self.rectify_maps = [Path(m) for m in rectify_maps]
+            if len(self.rectify_maps) != len(self.files):
+                raise ValueError(f"EventWindowDataset: {len(self.rectify_maps)} rectify maps for {len(self.files)} "
+                                 "data files (rectify_maps, cmax train --rectify-map: give one rectify_map.h5 per data "
+                                 "file, each its sequence's, in the same order)")
+        rectifiers = []
         # integers, not passed through int(): 2.5 events were 2, a crop of 64.7 rows 64, "600" was read as 600 and
         # NaN was int()'s raw error
         if not is_count(num_events, 2):
@@ -156,6 +197,8 @@ class EventWindowDataset(Dataset):
                 size = data.sensor_size
                 if n >= self.num_events:
                     check_event_sample(data)
+                if self.rectify_maps is not None:
+                    rectifiers.append(_rectifier(self.rectify_maps[len(rectifiers)], path, data))
             finally:
                 data.close()
             if n < self.num_events:
@@ -168,7 +211,8 @@ class EventWindowDataset(Dataset):
             sizes.append(size)
             counts.append(k)
             slack.append(n - k * self.num_events)
-        self.sensor_sizes = sizes
+        self.sensor_sizes = sizes  # (rectified: the rectified image's, of the same size)
+        self._rectify = rectifiers if self.rectify_maps is not None else None
         self.teacher_files = None
         if teacher_files is not None:
             self.teacher_files = [Path(t) for t in teacher_files]
@@ -176,7 +220,7 @@ class EventWindowDataset(Dataset):
                 raise ValueError(f"EventWindowDataset: {len(self.teacher_files)} teacher files for {len(self.files)} "
                                  "data files (give one per data file, in the same order)")
             for path, tpath, k, size in zip(self.files, self.teacher_files, counts, sizes, strict=True):
-                _check_teacher(tpath, path, self.num_events, k, size)
+                _check_teacher(tpath, path, self.num_events, k, size, rectified=self._rectify is not None)
         self._counts = np.asarray(counts, dtype=np.int64)
         self._slack = np.asarray(slack, dtype=np.int64)
         self._cum = np.concatenate([[0], np.cumsum(self._counts)])
@@ -246,6 +290,13 @@ class EventWindowDataset(Dataset):
     def __getitem__(self, index: int) -> dict:
         f, start, (x0, y0) = self.locate(index)
         ev = self._reader(f).events(start, start + self.num_events)
+        if self._rectify is not None:  # (as predict's network input: the events the map kept, their span)
+            ev = self._rectify[f](ev)
+            if len(ev) < 2:
+                raise ValueError(f"EventWindowDataset: {self.files[f]} events [{start}, {start + self.num_events}): "
+                                 f"the rectify map {self.rectify_maps[f]} keeps {len(ev)} of them inside the "
+                                 "rectified image; check that it is this sequence's map (rectify_maps, cmax train "
+                                 "--rectify-map)")
         t0, t1 = float(ev.t[0]), float(ev.t[-1])
         if not t1 > t0:
             raise ValueError(f"EventWindowDataset: {self.files[f]} events [{start}, {start + self.num_events}) "
@@ -300,10 +351,31 @@ class EventWindowDataset(Dataset):
 _EVENT_KEYS = ("x", "y", "tau", "pol", "p")
 
 
+def _rectifier(map_path: Path, data_path: Path, data):
+    """:func:`dsec_rectification` of ``map_path`` for the open data file ``data`` (at ``data_path``): a ValueError
+    naming the option where the data file is not DSEC's, or the map is missing, unreadable or of another size."""
+    from cmax.dsec import DsecEvents, DsecFormatError
+
+    where = "rectify_maps (cmax train --rectify-map)"
+    if not isinstance(data, DsecEvents):
+        raise ValueError(f"EventWindowDataset: {where}: {map_path} is given for {data_path}, an MVSEC-format file; a "
+                         "rectify map applies to DSEC events.h5 files (an MVSEC file's events are trained on as "
+                         "stored, as cmax predict feeds them)")
+    if not map_path.is_file():
+        raise FileNotFoundError(f"EventWindowDataset: {where}: {map_path}: no such file (DSEC's rectify_map.h5 of "
+                                f"{data_path})")
+    try:
+        return dsec_rectification(map_path, data.sensor_size)
+    except DsecFormatError as exc:
+        raise ValueError(f"EventWindowDataset: {where} of {data_path}: {exc}") from exc
+
+
 def _check_teacher(tpath: Path, data_path: Path, num_events: int, count: int, size,
-                   owner: str = "EventWindowDataset", solve_options: str = "") -> None:
+                   owner: str = "EventWindowDataset", solve_options: str = "", rectified: bool | None = None) -> None:
     """A teacher result file must be ``cmax solve data_path --window-events num_events`` (ValueError;
-    ``owner`` names the dataset class, ``solve_options`` the command's other options in the message)."""
+    ``owner`` names the dataset class, ``solve_options`` the command's other options in the message); with
+    ``rectified`` True its flow on the rectified grid (``flow_grid = "rectified"``, ``--rectify-map``), with False
+    not (None: not checked)."""
     command = f"cmax solve {data_path}{solve_options} --window-events {num_events}"
     try:
         r = read_result(tpath, load_flow=False)
@@ -320,6 +392,15 @@ def _check_teacher(tpath: Path, data_path: Path, num_events: int, count: int, si
     src = a.get("source_file")
     if src is not None and Path(src).name != data_path.name:
         raise ValueError(f"{owner}: teacher file {tpath} was solved on {src}, not {data_path}")
+    on_rectified = a.get("flow_grid") == "rectified"
+    if rectified is not None and on_rectified != rectified:
+        raise ValueError(f"{owner}: teacher file {tpath} holds flows on the "
+                         f"{'rectified' if on_rectified else 'raw'} grid, the samples are "
+                         f"{'rectified' if rectified else 'raw'} events"
+                         + (f" (solve it with --rectify-map, the data file's map: cmax solve {data_path} --rectify-map "
+                            f"MAP --window-events {num_events})" if rectified else
+                            " (the teacher was solved with --rectify-map: train with cmax train --rectify-map too, or "
+                            "solve it again without)"))
 
 
 def collate_event_windows(samples: Sequence[dict]) -> dict:

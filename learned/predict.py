@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import os
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -41,7 +42,7 @@ from ._checks import is_count, is_number
 from .train import model_from_checkpoint, read_checkpoint
 from .volume import event_volume
 
-__all__ = ["predict", "predict_events"]
+__all__ = ["predict", "predict_events", "warn_rectification"]
 
 _REGIONS = ("crop", "full")
 
@@ -239,6 +240,22 @@ def _flow_records(model, data, count: int, r: _Region, bins: int, device, centre
     return record_of
 
 
+def warn_rectification(checkpoint, config: dict, rectified: bool) -> None:
+    """Warn where the events fed to the network are rectified (``cmax predict --rectify-map``) and the checkpoint's
+    training samples were not, or the other way round (its config's ``rectify_maps``: ``cmax train
+    --rectify-map``): the network then sees inputs of another geometry than it learned on."""
+    maps = config.get("rectify_maps")
+    trained = isinstance(maps, (list, tuple)) and len(maps) > 0
+    if trained and not rectified:
+        names = ", ".join(sorted({Path(str(m)).name for m in maps}))
+        warnings.warn(f"{checkpoint}: the network was trained on rectified events (DSEC rectify maps: {names}; cmax "
+                      "train --rectify-map) and is fed raw ones here; give the sequence's --rectify-map", stacklevel=3)
+    elif rectified and not trained:
+        warnings.warn(f"{checkpoint}: the network was trained on raw (unrectified) events and is fed rectified ones "
+                      "here (--rectify-map); train with cmax train --rectify-map for DSEC's rectified inputs",
+                      stacklevel=3)
+
+
 def predict_events(checkpoint: str | os.PathLike, source, windows, out: str | os.PathLike, *, source_attrs: dict,
                    num_events: int | None = None, region: str = "crop", rectify=None, rectify_attrs=None,
                    device: str = "cpu", progress: bool = True, resume: bool = False) -> Path:
@@ -250,7 +267,10 @@ def predict_events(checkpoint: str | os.PathLike, source, windows, out: str | os
             events to find each window's centre). windows: its windows (``(t0_s, t1_s, e0, e1)``).
         source_attrs: the input's result attributes (``source_file``, ``input_format``, ``windowing``, ...).
         rectify: raw events -> rectified events on an image of the sensor's size (DSEC's ``rectify_map.h5``:
-            ``cmax predict --rectify-map``), the flow then on the rectified grid; ``rectify_attrs`` say so.
+            ``cmax predict --rectify-map``, :func:`learned.dataset.dsec_rectification`), the flow then on the
+            rectified grid; ``rectify_attrs`` say so. A checkpoint trained on rectified events (its config's
+            ``rectify_maps``) without it, or one trained on raw events with it, is warned about
+            (:func:`warn_rectification`).
         num_events, region, device, progress, resume: as :func:`predict`.
     """
     from cmax.driver import as_windows
@@ -263,6 +283,7 @@ def predict_events(checkpoint: str | os.PathLike, source, windows, out: str | os
     cfg = ckpt["config"]
     bins = int(ckpt["arch"]["num_bins"])
     count = input_count(cfg, num_events)
+    warn_rectification(checkpoint, cfg, rectify is not None)
     ws = as_windows(windows)
     r = _region(cfg, region, source.sensor_size, source_attrs.get("source_file"))
     mids = [0.5 * (w.t0_s + w.t1_s) for w in ws]

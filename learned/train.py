@@ -147,7 +147,7 @@ _RESUMABLE_CHANGES = ("steps", "checkpoint_every", "num_workers", "device", "thr
                       "val_num_events", "val_region", "init_checkpoint")
 # Config fields holding file paths: compared on resume as the files they name (a relative path given
 # again as absolute, or with a trailing slash, is the same file)
-PATH_FIELDS = ("calib", "teacher_files", "val_data", "val_gt", "init_checkpoint")
+PATH_FIELDS = ("calib", "teacher_files", "val_data", "val_gt", "init_checkpoint", "rectify_maps")
 VALIDATION_NAME = "validation.csv"
 #: The most torch threads a config may ask for: far past any machine's cores (100,000 exhausted the process's
 #: resources and killed it), under which a run's own share is given.
@@ -219,6 +219,10 @@ class TrainConfig:
     (its ``*_gt.hdf5``, e.g. a simulated sequence), the AEE over windows of ``val_dt`` frames
     (:func:`learned.predict.predict` with ``val_num_events`` events, default ``num_events``, then
     :func:`eval.evaluate.evaluate_flow`, standard protocol, every window) after every checkpoint.
+    ``rectify_maps`` (optional): one DSEC ``rectify_map.h5`` per data file (DSEC ``events.h5`` files, same order;
+    ``cmax train --rectify-map``): the samples are rectified as ``cmax predict --rectify-map`` rectifies its inputs
+    (:func:`learned.dataset.dsec_rectification`); a resume compares the maps by content, and predict warns where a
+    checkpoint trained so is fed raw events, or one trained on raw events rectified ones.
     """
 
     num_events: int = 30000
@@ -257,6 +261,7 @@ class TrainConfig:
     teacher_files: tuple[str, ...] | None = None
     teacher_weight: float = 0.0
     teacher_steps: int = 0
+    rectify_maps: tuple[str, ...] | None = None
     extra: dict = field(default_factory=dict, repr=False)  # reserved: unused, keeps TOML round trips
 
     def __post_init__(self) -> None:
@@ -271,6 +276,8 @@ class TrainConfig:
         convert("crop", lambda v: tuple(operator.index(c) for c in v), "(H, W), two integers")
         if self.teacher_files is not None:
             convert("teacher_files", _paths, "a list of paths")
+        if self.rectify_maps is not None:
+            convert("rectify_maps", _paths, "a list of paths (one DSEC rectify_map.h5 per data file)")
         convert("betas", lambda v: tuple(float(b) for b in v), "two numbers")
         for name in ("val_data", "val_gt"):  # (stored as text: config.json and the checkpoint hold it)
             if isinstance(getattr(self, name), os.PathLike):
@@ -392,6 +399,8 @@ class TrainConfig:
         out["betas"] = list(self.betas)
         if self.teacher_files is not None:
             out["teacher_files"] = list(self.teacher_files)
+        if self.rectify_maps is not None:
+            out["rectify_maps"] = list(self.rectify_maps)
         return out
 
     @classmethod
@@ -717,10 +726,16 @@ def file_sha256(path: str | os.PathLike) -> str:
 def path_fingerprint(key: str, value) -> list | None:
     """What a resume compares of a path field where the path itself changed (the run's files moved), or
     None where a file is missing: for ``calib``, the name and sha256 of its camchain YAML and of the
-    rectification maps beside it (small files, all that is read); for other fields (the teacher files), each
+    rectification maps beside it (small files, all that is read); for ``rectify_maps`` each map's name and sha256
+    (DSEC's maps of all sequences share their name and size); for other fields (the teacher files), each
     file's name and size, as :func:`data_fingerprint` does for the data."""
     if value is None:
         return None
+    if key == "rectify_maps":
+        maps = list(value) if isinstance(value, (list, tuple)) else [value]
+        if not all(Path(f).is_file() for f in maps):
+            return None
+        return [[Path(f).name, file_sha256(f)] for f in maps]
     if key == "calib":
         from eval.calibration import find_camchain
 
@@ -944,7 +959,8 @@ def _train(config: TrainConfig, data_files, run_dir: Path, resume: bool, progres
                                  num_bins=config.num_bins, seed=config.seed, camera=config.camera,
                                  random_crop=config.random_crop, random_start=config.random_start,
                                  random_flip=config.random_flip,
-                                 teacher_files=config.teacher_files if config.teacher_weight > 0 else None)
+                                 teacher_files=config.teacher_files if config.teacher_weight > 0 else None,
+                                 rectify_maps=config.rectify_maps)
     model = build_model(arch, seed=config.seed).to(device)
     counter = {"step": 0 if ckpt is None else int(ckpt["step"])}  # the optimiser step a batch is for
     net = model
@@ -1406,8 +1422,9 @@ def export_checkpoint(checkpoint: str | os.PathLike, out: str | os.PathLike) -> 
     for key in ("val_data", "val_gt"):
         if config.get(key):
             config[key] = Path(config[key]).name
-    if config.get("teacher_files"):
-        config["teacher_files"] = [Path(t).name for t in config["teacher_files"]]
+    for key in ("teacher_files", "rectify_maps"):
+        if config.get(key):
+            config[key] = [Path(t).name for t in config[key]]
     if config.get("calib"):  # the egomotion + depth network's calibration (its cameras travel in the file)
         config["calib"] = Path(config["calib"]).name
     slim = {k: ckpt[k] for k in ("format", "model", "arch", "step", "cameras") if k in ckpt}

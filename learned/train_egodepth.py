@@ -230,6 +230,9 @@ class EgoDepthConfig(TrainConfig):
             bad("random_flip", "a mirrored sample is no longer a rectified stereo pair with these intrinsics")
         if getattr(self, "canvas_margin_px", 0):
             bad("canvas_margin_px", "is a flow-network setting (omit it)")
+        if self.rectify_maps is not None:
+            bad("rectify_maps", "is a flow-network setting (DSEC events.h5 files; omit it): the egodepth network "
+                                "rectifies with its calibration's maps, rectify = true")
         if self.val_data is not None:
             bad("val_data", "validation during training is a flow-network feature (evaluate checkpoints with "
                             "cmax predict --model egodepth and cmax evaluate)")

@@ -1559,6 +1559,10 @@ def _add_train(p: argparse.ArgumentParser) -> None:
                         "(teacher_weight, teacher_steps); overrides the config's teacher_files. --model flow: "
                         "`cmax solve DATA --window-events N` (the CMax solver's flows); --model egodepth: `cmax "
                         "solve DATA --method stereo-egomotion --window-events N --calib C` (its stereo depth)")
+    p.add_argument("--rectify-map", nargs="+", action="extend", default=None, metavar="RECTIFY_MAP.h5",
+                   help="--model flow on DSEC events.h5 files: one rectify_map.h5 per --data file (each its "
+                        "sequence's, in the same order); the samples are rectified as cmax predict --rectify-map "
+                        "rectifies its inputs; overrides the config's rectify_maps")
     p.add_argument("--val", nargs=2, default=None, metavar=("DATA", "GT"),
                    help="validation sequence (*_data.hdf5 and its *_gt.hdf5): AEE after every checkpoint, in "
                         "validation.csv; overrides the config's val_data / val_gt")
@@ -1615,6 +1619,9 @@ def _run_train(args) -> int:
                        "weights-only copy cannot be resumed")
     if args.model == "flow" and (args.calib is not None or args.init is not None):
         raise CliError(("--calib" if args.calib is not None else "--init") + " applies to --model egodepth")
+    if args.model == "egodepth" and args.rectify_map is not None:
+        raise CliError("--rectify-map applies to --model flow (DSEC events.h5 files); the egodepth network "
+                       "rectifies with its calibration's maps (rectify = true in the --config TOML)")
     for path in args.data:  # (said here, not by the dataset class a CLI user does not know)
         if Path(path).is_dir():
             raise CliError(f"--data {path} is a folder; name its *_data.hdf5 file(s)")
@@ -1678,6 +1685,16 @@ def _run_train(args) -> int:
                 raise CliError(f"--teacher is given but the config's {' and '.join(weights)} "
                                f"{'is' if len(weights) == 1 else 'are'} 0, so the files would not be used; "
                                "set a weight > 0 in the --config TOML (e.g. teacher_weight = 1.0)")
+        if args.rectify_map is not None:
+            if len(args.rectify_map) != len(args.data):
+                raise CliError(f"--rectify-map needs one rectify_map.h5 per --data file ({len(args.data)}), got "
+                               f"{len(args.rectify_map)} (DSEC gives one per sequence: each events.h5's own, in the "
+                               "order of --data)")
+            for path in args.rectify_map:
+                if not Path(path).is_file():
+                    raise CliError(f"--rectify-map {path}: no such file")
+            config = _override(config, "--rectify-map " + " ".join(str(m) for m in args.rectify_map),
+                               rectify_maps=tuple(str(m) for m in args.rectify_map))
         # every file path of the config stored absolute (the CLI's, a --config TOML's relative to the
         # working directory): a run resumes from any folder
         for name in PATH_FIELDS:
@@ -1784,11 +1801,9 @@ def _predict_event_file(args) -> int:
         print(f"cmax: note: {note}", file=sys.stderr)
     rectify, rectify_attrs = None, None
     if args.rectify_map is not None:
-        from cmax.dsec import read_rectify_map
-        from eval.calibration import rectify_events
+        from learned.dataset import dsec_rectification
 
-        map_x, map_y = read_rectify_map(args.rectify_map, tuple(source.sensor_size))
-        rectify = partial(rectify_events, map_x=map_x, map_y=map_y)
+        rectify = dsec_rectification(args.rectify_map, source.sensor_size)  # (as cmax train --rectify-map's samples)
         rectify_attrs = {"rectify_map_file": str(Path(args.rectify_map).resolve()), "flow_grid": "rectified"}
     attrs = {"source_file": str(Path(args.data).resolve()), **input_attrs}
     try:
