@@ -840,10 +840,62 @@ def write_rectification_maps(folder, scene: str, left_x, left_y, right_x=None, r
 _NUMBER = re.compile(r"^[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$")
 
 
-def _scalar(text: str):
+#: The escapes of a double-quoted YAML string, each by the character after its backslash (and ``\x``, ``\u``,
+#: ``\U``: the character of the 2, 4 or 8 hexadecimal digits that follow)
+_DOUBLE_QUOTED_ESCAPES = {"0": "\0", "a": "\a", "b": "\b", "t": "\t", "\t": "\t", "n": "\n", "v": "\v", "f": "\f",
+                          "r": "\r", "e": "\x1b", " ": " ", '"': '"', "/": "/", "\\": "\\", "N": "\x85",
+                          "_": "\xa0", "L": "\u2028", "P": "\u2029"}
+_HEX_ESCAPES = {"x": 2, "u": 4, "U": 8}
+
+
+def _is_character(code: int) -> bool:
+    """Whether ``code`` is a Unicode character's (a UTF-8 file can hold): in range, no surrogate."""
+    return 0 <= code <= 0x10FFFF and not 0xD800 <= code <= 0xDFFF
+
+
+def _quoted(text: str, where: str) -> str:
+    """The string of the quoted scalar ``text`` (its first character a quote), as YAML reads it: in a
+    single-quoted one ``''`` is a quote and a backslash is itself, in a double-quoted one a backslash starts an
+    escape (``\\"``, ``\\\\``, ``\\n``, ``\\x41`` ...). Raises :class:`CalibrationError` naming ``where`` for text after
+    its closing quote (as in ``'it's'``), no closing quote or an unknown escape."""
+    quote, out, i = text[0], [], 1
+    while i < len(text):
+        c = text[i]
+        if c == quote and quote == "'" and text[i + 1:i + 2] == "'":
+            out.append("'")
+            i += 2
+        elif c == quote:
+            if text[i + 1:].strip():
+                hint = (" (a quote inside a single-quoted string is written '')" if quote == "'"
+                        else ' (a quote inside a double-quoted string is written \\")')
+                raise CalibrationError(f"{where}: text after the closing quote of {text!r}{hint}")
+            return "".join(out)
+        elif c == "\\" and quote == '"':
+            code = text[i + 1:i + 2]
+            digits = _HEX_ESCAPES.get(code)
+            if digits is not None:
+                hex_ = text[i + 2:i + 2 + digits]
+                if len(hex_) != digits or not re.fullmatch(r"[0-9A-Fa-f]+", hex_) or not _is_character(int(hex_, 16)):
+                    raise CalibrationError(f"{where}: a bad \\{code} escape (it takes {digits} hexadecimal digits) in "
+                                           f"{text!r}")
+                out.append(chr(int(hex_, 16)))
+                i += 2 + digits
+            elif code in _DOUBLE_QUOTED_ESCAPES:
+                out.append(_DOUBLE_QUOTED_ESCAPES[code])
+                i += 2
+            else:
+                raise CalibrationError(f"{where}: an unknown escape '\\{code}' in the double-quoted {text!r} (a "
+                                       "backslash itself is written \\\\, or single-quote the string)")
+        else:
+            out.append(c)
+            i += 1
+    raise CalibrationError(f"{where}: no closing quote in {text!r}")
+
+
+def _scalar(text: str, where: str = "<yaml>"):
     text = text.strip()
-    if len(text) >= 2 and text[0] == text[-1] and text[0] in "'\"":
-        return text[1:-1]
+    if text[:1] in ("'", '"'):
+        return _quoted(text, where)
     if re.fullmatch(r"[-+]?\d+", text):
         return int(text)
     if _NUMBER.match(text):
@@ -881,7 +933,7 @@ def _flow(text: str, where: str):
                 continue
             if c in ",]":
                 if token is not None and token.strip():
-                    items.append(_scalar(token))
+                    items.append(_scalar(token, where))
                 elif token is not None and c == ",":  # (an empty list and a trailing comma are YAML's, [1,, 2] not)
                     raise CalibrationError(f"{where}: an empty entry (two commas, or a comma first) in list {text!r}")
                 token = ""
@@ -954,7 +1006,7 @@ def _open_brackets(line: str) -> int:
 
 def _value(text: str, where: str):
     text = text.strip()
-    return _flow(text, where) if text.startswith("[") else _scalar(text)
+    return _flow(text, where) if text.startswith("[") else _scalar(text, where)
 
 
 def _is_item(content: str) -> bool:
@@ -966,7 +1018,8 @@ def parse_simple_yaml(text: str, source: str = "<yaml>"):
 
     Supported: ``key: value`` mappings nested by indentation, ``key:`` followed by a more-indented
     block, flow list or a block sequence (``- value``, possibly at the key's own indentation), flow lists
-    (possibly nested, possibly over several lines), numbers, booleans, null, plain and quoted strings,
+    (possibly nested, possibly over several lines), numbers, booleans, null, plain and quoted strings (on one
+    line; single-quoted: ``''`` a quote, a backslash itself; double-quoted: YAML's backslash escapes),
     ``#`` comments, one document (directives such as ``%YAML 1.1`` before it, its ``---`` start and ``...`` end
     marks). Anything else raises :class:`CalibrationError` with the line number.
     """
@@ -1229,6 +1282,20 @@ def _plain(v):
     return v
 
 
+#: The strings :func:`write_camchain` writes as they are (plain; every other it single-quotes): ones that every YAML
+#: reader reads as that string (no indicator, comment, number, date or ``: `` in them), as ``pinhole`` and
+#: ``/davis/left/events``
+_PLAIN_STRING = re.compile(r"[A-Za-z_/][A-Za-z0-9_./-]*( [A-Za-z0-9_./-]+)*")
+
+
+def _yaml_printable(c: str) -> bool:
+    """Whether a YAML file may hold ``c`` as it is, in a single-quoted string: a tab or a printable character, no
+    line break (YAML's printable set, less NEL and the line and paragraph separators)."""
+    code = ord(c)
+    return (c == "\t" or 0x20 <= code <= 0x7E or (0xA0 <= code <= 0xD7FF and c not in "\u2028\u2029")
+            or 0xE000 <= code <= 0xFFFD or 0x10000 <= code <= 0x10FFFF)
+
+
 def _yaml_scalar(v) -> str:
     v = _plain(v)
     if v is None:
@@ -1243,15 +1310,19 @@ def _yaml_scalar(v) -> str:
         raise CalibrationError(f"cannot write a {type(v).__name__} ({v!r}): a camchain holds numbers, strings, "
                                "booleans, null and lists of them")
     text = v
-    if "\n" in text or "\r" in text:  # (written, it split the line: a camchain read_camchain refuses)
+    # (a line break, written, split the line: a camchain read_camchain refuses)
+    if any(c in text for c in "\n\r\x85\u2028\u2029"):
         raise CalibrationError(f"cannot write the string {text!r} (it holds a line break)")
-    if _scalar(text) != text or any(c in text for c in ":#[],'\"") or text != text.strip():
-        if "'" not in text:
-            return f"'{text}'"
-        if '"' not in text:
-            return f'"{text}"'
-        raise CalibrationError(f"cannot write the string {text!r} (it holds both quote characters)")
-    return text
+    odd = next((c for c in text if not _yaml_printable(c)), None)
+    if odd is not None:  # (a YAML reader refuses the file; str.splitlines() split the line at \x0c, \x1c ...)
+        raise CalibrationError(f"cannot write the string {text!r} (it holds {odd!r}, a character a YAML file "
+                               "cannot hold as it is)")
+    if (_PLAIN_STRING.fullmatch(text) and _scalar(text) == text
+            and text.lower() not in ("yes", "no", "on", "off", "y", "n")):  # (YAML 1.1's booleans: PyYAML's too)
+        return text
+    # single-quoted: '' a quote, every other character itself, backslashes too (double quotes wrote them as they
+    # were, which a YAML reader takes as escapes: "a\tb" a tab, "C:\d" refused)
+    return "'" + text.replace("'", "''") + "'"
 
 
 #: The keys :func:`write_camchain` writes an ``extras`` key as it is (read back as itself), and those it writes
@@ -1307,7 +1378,9 @@ def write_camchain(yaml_path, stereo: StereoCalibration) -> Path:
     """Write ``stereo`` as a Kalibr camchain YAML (cam0 = left, cam1 = right), atomically.
 
     Floats are written with ``repr`` so that :func:`read_camchain` returns the same values exactly;
-    ``extras`` (T_cam_imu, rostopic, ...) are written back too (scalars, lists, lists of rows).
+    ``extras`` (T_cam_imu, rostopic, ...) are written back too (scalars, lists, lists of rows); a string plain
+    where every YAML reader reads it as itself (``pinhole``, ``/davis/left/events``), else single-quoted (``''`` for
+    a quote), one holding a line break or another character a YAML file cannot hold (a control character) refused.
     """
     path = Path(yaml_path)
     lines = ["cam0:"] + _yaml_camera(stereo.left) + ["cam1:"] + _yaml_camera(stereo.right)

@@ -672,3 +672,31 @@ def test_read_rectification_maps_refuses_a_fractional_sensor_size(tmp_path):
         with pytest.raises(CalibrationError, match=r"sensor_size must be \(H, W\), two positive whole numbers"):
             read_rectification_maps(tmp_path, "s", sensor_size=bad)
     assert read_rectification_maps(tmp_path, "s", sensor_size=(np.int64(3), 4.0)).left_y.shape == (3, 4)
+
+
+def test_quoted_strings_read_and_written_as_yaml_reads_them(tmp_path):
+    """'' in a single-quoted string (YAML's quote) read as two quotes, 'it''s' as "it''s", and a double-quoted
+    string's escapes as they were ("a\\"b" as 'a\\\\"b'); write_camchain wrote a string holding a quote in double
+    quotes, its backslashes as they were (which a YAML reader reads as escapes, "C:\\d" refused), and refused one
+    holding both quote characters."""
+    data = parse_simple_yaml("a: 'it''s'\nb: ['x''y', '''']\nc: '\\d\\'\nd: \"q\\\"r\\\\s\\x41\\u00e9\\t|\"\n"
+                             "e: ''\nf: \"it's\"\n")
+    assert data == {"a": "it's", "b": ["x'y", "'"], "c": "\\d\\", "d": "q\"r\\sA\u00e9\t|", "e": "", "f": "it's"}
+    for text, message in (("a: 'it's'\n", "text after the closing quote of \"'it's'\" .*written ''"),
+                          ("a: ['x' y]\n", "text after the closing quote"), ("a: 'x\n", "no closing quote"),
+                          ('a: "C:\\data"\n', "an unknown escape '\\\\d'"), ('a: "\\x4"\n', "a bad \\\\x escape")):
+        with pytest.raises(CalibrationError, match=rf"^c\.yaml:1: {message}"):
+            parse_simple_yaml(text, "c.yaml")
+    strings = ["it's", 'say "hi"', "both ' and \"", "C:\\data\\new", "a\\tb \\", "'lead", '"lead', "tab\tin",
+               "yes", "On", "x: y", "-1", "~", "&a", "*b", "!c", "@d", "% e", "{f}", "g h", "caf\u00e9"]
+    left = dataclasses.replace(MVSEC_INDOOR_FLYING_LEFT, extras={f"s{i}": t for i, t in enumerate(strings)})
+    path = write_camchain(tmp_path / "c.yaml", StereoCalibration(left, MVSEC_INDOOR_FLYING_RIGHT))
+    written = path.read_text()
+    assert "  s0: 'it''s'\n" in written and "  s3: 'C:\\data\\new'\n" in written and "  s4: 'a\\tb \\'\n" in written
+    assert "  s19: g h\n" in written and "  rostopic" not in written
+    back = read_camchain(path).left.extras
+    assert [back[f"s{i}"] for i in range(len(strings))] == strings
+    for text in ("a\x0cb", "\x1b[0m", "a\x00"):  # (characters a YAML file cannot hold; \x0c split the line here)
+        left = dataclasses.replace(MVSEC_INDOOR_FLYING_LEFT, extras={"rostopic": text})
+        with pytest.raises(CalibrationError, match=r"cannot write the string .* a character a YAML file cannot hold"):
+            write_camchain(tmp_path / "d.yaml", StereoCalibration(left, MVSEC_INDOOR_FLYING_RIGHT))
