@@ -21,7 +21,9 @@ Conventions (MVSEC.md section 3):
 * ``T_cn_cnm1`` (4 x 4): transform from camera n-1's coordinates into camera n's (Kalibr).
 
 PyYAML is not a dependency: :func:`read_camchain` parses the simple YAML subset Kalibr writes
-(nested mappings by indentation, block sequences ``- [...]``, flow lists, numbers and plain strings).
+(nested mappings by indentation, block sequences ``- [...]``, flow lists, numbers, plain and quoted strings;
+:func:`parse_simple_yaml` lists it) and refuses, naming the file and line, what lies outside it (a flow mapping
+``{a: 1}``, an anchor, a tag, a block scalar ...), which it read as a string before.
 """
 
 from __future__ import annotations
@@ -1004,6 +1006,42 @@ def _open_brackets(line: str) -> int:
     return masked.count("[") - masked.count("]")
 
 
+#: What YAML reads a value (or key, or list entry) starting with each of these characters as, outside this subset
+#: (read as a plain string, it was silently another value than a YAML reader's)
+_UNSUPPORTED_START = {"{": "a flow mapping ({key: value})", "}": "a flow mapping's '}'", "&": "an anchor (&name)",
+                      "*": "an alias (*name)", "!": "a tag (!name)", "|": "a block scalar (| or >)",
+                      ">": "a block scalar (| or >)", "%": "a reserved character ('%')",
+                      "@": "a reserved character ('@')", "`": "a reserved character ('`')",
+                      ",": "a plain string starting with ','", "]": "a plain string starting with ']'"}
+
+
+def _unsupported(text: str) -> str | None:
+    """What ``text`` (a value, or a sequence item) holds that :func:`parse_simple_yaml` does not read (a flow mapping,
+    an anchor, an alias, a tag, a block scalar, also as a flow list's entry), None for nothing."""
+    masked = _mask_quotes(text.strip())
+    if not masked.startswith("["):
+        return _UNSUPPORTED_START.get(masked[:1])
+    if "{" in masked or "}" in masked:  # ([a{b] is no YAML either)
+        return _UNSUPPORTED_START["{"] + " in a list"
+    for entry in re.split(r"[\[\],]", masked):
+        entry = entry.strip()
+        if entry[:1] in _UNSUPPORTED_START and entry[:1] not in ",]":
+            return _UNSUPPORTED_START[entry[:1]] + " in a list"
+        if re.search(r":(\s|$)", entry):  # ([a: 1] is YAML's [{a: 1}])
+            return f"a flow mapping entry ({entry!r}: a one-entry mapping) in a list"
+    return None
+
+
+def _refuse_unsupported(text: str, where: str, key: str | None) -> None:
+    """A :class:`CalibrationError` naming ``where`` (file and line) and ``key`` where ``text`` holds what
+    :func:`parse_simple_yaml` does not read."""
+    problem = _unsupported(text)
+    if problem is not None:
+        hint = "; write a mapping as indented 'key: value' lines" if "flow mapping" in problem else ""
+        raise CalibrationError(f"{where}: {key or 'top level'}: {problem} is not supported (a camchain holds the YAML "
+                               f"subset Kalibr writes{hint}), got {text.strip()[:80]!r}")
+
+
 def _value(text: str, where: str):
     text = text.strip()
     return _flow(text, where) if text.startswith("[") else _scalar(text, where)
@@ -1016,12 +1054,15 @@ def _is_item(content: str) -> bool:
 def parse_simple_yaml(text: str, source: str = "<yaml>"):
     """Parse the YAML subset of Kalibr camchains into dicts, lists and scalars.
 
-    Supported: ``key: value`` mappings nested by indentation, ``key:`` followed by a more-indented
+    Supported: ``key: value`` mappings nested by indentation (plain keys), ``key:`` followed by a more-indented
     block, flow list or a block sequence (``- value``, possibly at the key's own indentation), flow lists
     (possibly nested, possibly over several lines), numbers, booleans, null, plain and quoted strings (on one
     line; single-quoted: ``''`` a quote, a backslash itself; double-quoted: YAML's backslash escapes),
     ``#`` comments, one document (directives such as ``%YAML 1.1`` before it, its ``---`` start and ``...`` end
-    marks). Anything else raises :class:`CalibrationError` with the line number.
+    marks). Not supported, and refused (Kalibr writes none of them): flow mappings (``{a: 1}``, also in a list,
+    and a list's ``[a: 1]``), mappings inside sequences, anchors and aliases (``&a``, ``*a``), tags (``!!float``),
+    block scalars (``|``, ``>``), multi-line strings, quoted and complex (``?``) keys, more than one document.
+    Anything else raises :class:`CalibrationError` with the line number (and the key, where there is one).
     """
     return _parse_yaml(text, source)[0]
 
@@ -1069,16 +1110,18 @@ def _parse_yaml(text: str, source: str):
     def block(i: int, indent: int, path: tuple = ()):
         number, ind, content = lines[i]
         if _is_item(content):
-            return sequence(i, ind)
+            return sequence(i, ind, path)
         if content.startswith("["):  # (a flow list on the lines after its key: 'intrinsics:' then '  [fx, ...]')
+            _refuse_unsupported(content, f"{source}:{number}", path[-1] if path else None)
             return _flow(content, f"{source}:{number}"), i + 1
         return mapping(i, ind, path)
 
-    def sequence(i: int, indent: int):
+    def sequence(i: int, indent: int, path: tuple):
         out = []
         while i < len(lines) and lines[i][1] == indent and _is_item(lines[i][2]):
             number, _, content = lines[i]
             item = content[1:].strip()
+            _refuse_unsupported(item, f"{source}:{number}", f"{path[-1]} (a sequence item)" if path else None)
             if re.match(r"^[^\[\]'\"]+:(\s|$)", item):
                 raise CalibrationError(f"{source}:{number}: mappings inside sequences are not supported")
             out.append(_value(item, f"{source}:{number}"))
@@ -1091,6 +1134,14 @@ def _parse_yaml(text: str, source: str):
             number, _, content = lines[i]
             if content.startswith("- "):
                 break
+            if content.startswith("%"):
+                raise CalibrationError(f"{source}:{number}: expected 'key: value', got {content!r} (a directive such "
+                                       "as %YAML 1.1 goes before the document)")
+            if content[:1] in _UNSUPPORTED_START or content[:1] in "'\"?":  # ('{a: 1}' read as key '{a')
+                what = {"'": "a quoted key", '"': "a quoted key", "?": "a complex key ('? ')"}.get(content[0])
+                _refuse_unsupported(content, f"{source}:{number}", path[-1] if path else None)
+                raise CalibrationError(f"{source}:{number}: {path[-1] if path else 'top level'}: {what} is not "
+                                       f"supported (a camchain's keys are plain words), got {content[:80]!r}")
             m = re.match(r"^([^:\[\]]+?)\s*:(\s+(.*))?$", content)
             if not m:
                 raise CalibrationError(f"{source}:{number}: expected 'key: value', got {content!r}")
@@ -1100,6 +1151,7 @@ def _parse_yaml(text: str, source: str):
             key_lines[path + (key,)] = number
             i += 1
             if rest:
+                _refuse_unsupported(rest, f"{source}:{number}", key)
                 out[key] = _value(rest, f"{source}:{number}")
             elif i < len(lines) and (lines[i][1] > indent
                                      or (lines[i][1] == indent and _is_item(lines[i][2]))):

@@ -700,3 +700,32 @@ def test_quoted_strings_read_and_written_as_yaml_reads_them(tmp_path):
         left = dataclasses.replace(MVSEC_INDOOR_FLYING_LEFT, extras={"rostopic": text})
         with pytest.raises(CalibrationError, match=r"cannot write the string .* a character a YAML file cannot hold"):
             write_camchain(tmp_path / "d.yaml", StereoCalibration(left, MVSEC_INDOOR_FLYING_RIGHT))
+
+
+def test_flow_mappings_and_other_yaml_outside_the_subset_are_refused(tmp_path):
+    """A flow mapping ({fx: 200, ...}) read as the string '{fx: 200', and so did an anchor, an alias, a tag
+    ('!!float 1' a string) and a block scalar's '|'; a '{a: 1}' line read as key '{a'. Each is now refused naming
+    the file, line and key."""
+    path = tmp_path / "camchain-flow.yaml"
+    path.write_text(KALIBR_SAMPLE.replace("  rostopic: /davis/left/image_raw   # a comment",
+                                          "  rostopic: {topic: /davis/left}"))
+    number = path.read_text().splitlines().index("  rostopic: {topic: /davis/left}") + 1
+    with pytest.raises(CalibrationError, match=rf"^{re.escape(str(path))}:{number}: rostopic: a flow mapping "
+                                               r"\({key: value}\) is not supported .*indented 'key: value' lines"):
+        read_camchain(path)
+    for text, line, key, what in (("a: {b: 1}\n", 1, "a", "a flow mapping"),
+                                  ("a:\n  {b: 1}\n", 2, "a", "a flow mapping"),
+                                  ("{a: 1}\n", 1, "top level", "a flow mapping"),
+                                  ("a:\n- {b: 1}\n", 2, r"a \(a sequence item\)", "a flow mapping"),
+                                  ("a:\n  b: [1, [2, {c: 3}]]\n", 2, "b", r"a flow mapping \({key: value}\) in a list"),
+                                  ("a: [b: 1]\n", 1, "a", "a flow mapping entry"),
+                                  ("a: [x{y]\n", 1, "a", "a flow mapping"),
+                                  ("a: &x 1\nb: *x\n", 1, "a", "an anchor"), ("a: *x\n", 1, "a", "an alias"),
+                                  ("a: !!float 1\n", 1, "a", "a tag"), ("a: |\n  x\n", 1, "a", "a block scalar"),
+                                  ("&x a: 1\n", 1, "top level", "an anchor"), ("'a': 1\n", 1, "top level",
+                                                                                "a quoted key")):
+        with pytest.raises(CalibrationError, match=rf"^c\.yaml:{line}: {key}: {what}"):
+            parse_simple_yaml(text, "c.yaml")
+    # quoted, or not first in a plain string, they are text
+    assert parse_simple_yaml("a: ['{x}', '&y', 'b: c', \"*z\"]\nb: '{p}'\nc: a{b} &c\nd: [http://y]\n") == {
+        "a": ["{x}", "&y", "b: c", "*z"], "b": "{p}", "c": "a{b} &c", "d": ["http://y"]}
