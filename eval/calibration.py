@@ -1209,19 +1209,28 @@ def _camera_from_yaml(entry, cam: str, source: str, key_lines=None) -> CameraCal
 
 
 def find_camchain(calib) -> Path:
-    """The camchain YAML of ``calib``: the file itself, or the one ``camchain*.yaml`` (else ``*.yaml`` but
-    Kalibr's IMU noise files, ``imu*.yaml``) of a folder (as the simulator's ``NAME_calib/``), else the folder's
+    """The camchain YAML of ``calib``: the file itself (of any name), or the one ``camchain*.yaml`` (else ``*.yaml``
+    but Kalibr's IMU noise files, ``imu*.yaml``) of a folder (as the simulator's ``NAME_calib/``), else the folder's
     ``calib.txt`` (an Event Camera Dataset sequence's, :func:`read_calib_txt`). Raises
-    :class:`CalibrationError` (a ValueError) naming the path."""
+    :class:`CalibrationError` (a ValueError) naming the path; for a folder holding several (Kalibr's
+    ``camchain-<bag>.yaml`` and ``camchain-imucam-<bag>.yaml``), or only ``.yml`` files (Kalibr writes ``.yaml``;
+    the folder search takes no other suffix, as ``cmax info`` does not), naming them: the file itself is then
+    to be given."""
     path = Path(calib)
     if path.is_dir():
         found = sorted(path.glob("camchain*.yaml")) or sorted(p for p in path.glob("*.yaml")
                                                               if not p.name.startswith("imu"))
         if not found and (path / "calib.txt").is_file():  # (an Event Camera Dataset sequence folder)
             return path / "calib.txt"
-        if len(found) != 1:
+        if len(found) > 1:  # (it said "found 2", naming neither)
             raise CalibrationError(f"{path}: expected one camchain*.yaml in the calibration folder, found "
-                                   f"{len(found)}")
+                                   f"{len(found)}: {', '.join(p.name for p in found)}; give the one to use, the "
+                                   f"yaml file itself (as {found[0]})")
+        if not found:
+            yml = sorted(p.name for p in path.glob("*.yml") if not p.name.startswith("imu"))
+            also = (f" (it holds {', '.join(yml)}: give the file itself, or name it .yaml as Kalibr does)"
+                    if yml else "")
+            raise CalibrationError(f"{path}: expected one camchain*.yaml in the calibration folder, found 0{also}")
         return found[0]
     if not path.is_file():
         raise CalibrationError(f"{path}: no such calibration file or folder")

@@ -729,3 +729,25 @@ def test_flow_mappings_and_other_yaml_outside_the_subset_are_refused(tmp_path):
     # quoted, or not first in a plain string, they are text
     assert parse_simple_yaml("a: ['{x}', '&y', 'b: c', \"*z\"]\nb: '{p}'\nc: a{b} &c\nd: [http://y]\n") == {
         "a": ["{x}", "&y", "b: c", "*z"], "b": "{p}", "c": "a{b} &c", "d": ["http://y"]}
+
+
+def test_find_camchain_names_the_yaml_files_it_cannot_choose_between(tmp_path):
+    """A Kalibr output folder holding camchain-<bag>.yaml and camchain-imucam-<bag>.yaml was "found 2", naming
+    neither nor saying what to do; a folder holding only a .yml was "found 0"."""
+    kalibr = tmp_path / "kalibr"
+    kalibr.mkdir()
+    for name in ("camchain-bag.yaml", "camchain-imucam-bag.yaml", "imu-bag.yaml"):
+        (kalibr / name).write_text(KALIBR_SAMPLE)
+    with pytest.raises(CalibrationError, match=rf"^{re.escape(str(kalibr))}: expected one camchain\*\.yaml in the "
+                                               r"calibration folder, found 2: camchain-bag\.yaml, "
+                                               r"camchain-imucam-bag\.yaml; give the one to use, the yaml file "
+                                               rf"itself \(as {re.escape(str(kalibr / 'camchain-bag.yaml'))}\)$"):
+        find_camchain(kalibr)
+    assert find_camchain(kalibr / "camchain-imucam-bag.yaml") == kalibr / "camchain-imucam-bag.yaml"
+    yml = tmp_path / "yml"
+    yml.mkdir()
+    (yml / "camchain-bag.yml").write_text(KALIBR_SAMPLE)
+    with pytest.raises(CalibrationError, match=r"found 0 \(it holds camchain-bag\.yml: give the file itself, or name "
+                                               r"it \.yaml as Kalibr does\)$"):
+        find_camchain(yml)
+    assert read_camchain(find_camchain(yml / "camchain-bag.yml")).left.intrinsics == MVSEC_INDOOR_FLYING_LEFT.intrinsics
