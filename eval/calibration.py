@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cmax._text import line_tokens
+from cmax._text import token_lines
 from cmax.atomic import atomic_path
 from cmax.events import Events, _number, _whole_size
 
@@ -1245,6 +1245,8 @@ def _camchain_mapping(yaml_path, cams) -> tuple[Path, dict]:
 def _camchain_lines(yaml_path, cams) -> tuple[Path, dict, dict]:
     """:func:`_camchain_mapping`'s (path, mapping) and the line of each key (:func:`_parse_yaml`'s)."""
     path = Path(yaml_path)
+    if path.exists() and not path.is_file():  # (a folder, a named pipe: it was "not found")
+        raise CalibrationError(f"{path}: not a regular file (a camchain yaml is one)")
     if not path.is_file():
         raise CalibrationError(f"{path}: camchain file not found")
     try:  # (UTF-8, as YAML is, whatever the locale; a byte-order mark, which some Windows editors write, skipped)
@@ -1280,11 +1282,9 @@ def read_calib_txt(path, sensor_size) -> CameraCalibration:
     the events'. It holds no rectification either (one camera): a solve completes it as
     :meth:`CameraCalibration.with_monocular_rectification` says. Errors name the file."""
     path = Path(path)
-    try:  # (a UTF-8 byte-order mark skipped, as in the dataset's events.txt)
-        text = path.read_text(encoding="utf-8-sig")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise CalibrationError(f"{path}: cannot read ({exc})") from exc
-    tokens = [t for line in text.splitlines() for t in line_tokens(line)]
+    # (the text readers' own: a UTF-8 byte-order mark skipped, as in the dataset's events.txt; a path that is no
+    # regular file refused, where reading a named pipe waited for a writer for ever)
+    tokens = [t for _, values, _ in token_lines(path, CalibrationError) for t in values]
     try:
         values = [float(t) for t in tokens]
     except ValueError:

@@ -1,6 +1,7 @@
 """Calibration: equidistant model, rectification, camchain YAML and map files, rectified events."""
 
 import dataclasses
+import os
 import re
 import warnings
 
@@ -37,6 +38,7 @@ from eval.calibration import (
 )
 from eval.simulator.camera import StereoRig
 from eval.simulator.simulate import _calibration
+from tests._proc import run_python
 
 K_MVSEC = MVSEC_INDOOR_FLYING_LEFT.distortion_coeffs
 
@@ -751,3 +753,26 @@ def test_find_camchain_names_the_yaml_files_it_cannot_choose_between(tmp_path):
                                                r"it \.yaml as Kalibr does\)$"):
         find_camchain(yml)
     assert read_camchain(find_camchain(yml / "camchain-bag.yml")).left.intrinsics == MVSEC_INDOOR_FLYING_LEFT.intrinsics
+
+
+@pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="named pipes")
+def test_a_calib_txt_or_camchain_that_is_a_named_pipe_is_named_not_read(tmp_path):
+    """read_calib_txt opened a named pipe and waited for a writer for ever (hence a process of its own here), as
+    the other text readers no longer do; a camchain that is one, or a folder, was "camchain file not found"."""
+    pipe = tmp_path / "calib.txt"
+    os.mkfifo(pipe)
+    code = (f"from eval.calibration import read_calib_txt\ntry:\n    read_calib_txt({str(pipe)!r}, (180, 240))\n"
+            "except ValueError as exc:\n    print(exc)")
+    done = run_python(code, "read_calib_txt")
+    assert done.returncode == 0 and done.stdout == f"{pipe}: not a regular file\n", done.stderr
+    from eval.calibration import read_calib_txt
+    with pytest.raises(CalibrationError, match=rf"^{re.escape(str(tmp_path))}: not a regular file$"):
+        read_calib_txt(tmp_path, (180, 240))
+    (tmp_path / "ok.txt").write_text("\ufeff200 200 120 90 # fx fy cx cy\n")
+    assert read_calib_txt(tmp_path / "ok.txt", (180, 240)).intrinsics == (200.0, 200.0, 120.0, 90.0)
+    yaml_pipe = tmp_path / "camchain-pipe.yaml"
+    os.mkfifo(yaml_pipe)
+    for read in (read_camchain, read_camera):
+        for path in (yaml_pipe, tmp_path):
+            with pytest.raises(CalibrationError, match=rf"^{re.escape(str(path))}: not a regular file \(a camchain"):
+                read(path)
