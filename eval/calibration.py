@@ -818,7 +818,12 @@ def _write_text_atomic(path: Path, write) -> None:
 
 
 def write_rectification_maps(folder, scene: str, left_x, left_y, right_x=None, right_y=None) -> list[Path]:
-    """Write the maps as ``<scene>_{left,right}_{x,y}_map.txt`` (each atomically; right ones optional)."""
+    """Write the maps as ``<scene>_{left,right}_{x,y}_map.txt`` (each atomically; right ones optional).
+
+    Every value must be finite: a map file gives every raw pixel its rectified position, and
+    :func:`read_rectification_maps` refuses one holding NaN/inf (neither the simulator's lenses nor
+    :func:`computed_rectification_maps` make any: both refuse a lens that leaves a raw pixel without a ray). A
+    :class:`CalibrationError` naming the file and the first such pixel, before any file is written."""
     arrays = {("left", "x"): left_x, ("left", "y"): left_y}
     if (right_x is None) != (right_y is None):
         raise CalibrationError("right_x and right_y must be given together")
@@ -828,11 +833,19 @@ def write_rectification_maps(folder, scene: str, left_x, left_y, right_x=None, r
     shapes = {np.asarray(a).shape for a in arrays.values()}
     if len(shapes) != 1 or len(next(iter(shapes))) != 2:
         raise CalibrationError(f"maps must all be (H, W) of one shape, got {sorted(shapes)}")
+    data = {key: np.asarray(arr, dtype=np.float64) for key, arr in arrays.items()}
+    for (side, axis), arr in data.items():  # (written, they made a map file read_rectification_maps refuses)
+        bad = ~np.isfinite(arr)
+        if bad.any():
+            y, x = np.argwhere(bad)[0]
+            raise CalibrationError(f"{_map_path(folder, scene, side, axis)}: the {side} {axis} map holds "
+                                   f"{int(bad.sum())} NaN/inf value(s) (the first at x = {x}, y = {y}): a map file "
+                                   "gives every raw pixel a rectified position, which the maps' reader needs; "
+                                   "no map was written")
     written = []
-    for (side, axis), arr in arrays.items():
+    for (side, axis), arr in data.items():
         path = _map_path(folder, scene, side, axis)
-        data = np.asarray(arr, dtype=np.float64)
-        _write_text_atomic(path, lambda f, data=data: np.savetxt(f, data, fmt="%.17g"))
+        _write_text_atomic(path, lambda f, arr=arr: np.savetxt(f, arr, fmt="%.17g"))
         written.append(path)
     return written
 

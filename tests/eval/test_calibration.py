@@ -320,7 +320,7 @@ def test_calibration_maps_name_the_map_at_fault(tmp_path):
         calibration_maps(camchain, sensor_size=(3, 5))
     bad = lx.copy()
     bad[1, 2] = np.nan
-    write_rectification_maps(tmp_path, "s", lx, ly, bad, ry)
+    np.savetxt(tmp_path / "s_right_x_map.txt", bad)  # (by hand: write_rectification_maps refuses NaN)
     with pytest.raises(CalibrationError, match=r"s_right_x_map.txt: the map holds 1 NaN/inf value\(s\)$"):
         calibration_maps(camchain, sensor_size=(3, 5))
     write_rectification_maps(tmp_path, "s", lx, ly, rx, ry)
@@ -776,3 +776,19 @@ def test_a_calib_txt_or_camchain_that_is_a_named_pipe_is_named_not_read(tmp_path
         for path in (yaml_pipe, tmp_path):
             with pytest.raises(CalibrationError, match=rf"^{re.escape(str(path))}: not a regular file \(a camchain"):
                 read(path)
+
+
+def test_write_rectification_maps_refuses_nan_before_writing_any(tmp_path):
+    """A map holding NaN/inf was written, as a file read_rectification_maps then refuses ("the map holds 1
+    NaN/inf value(s)"), its partners beside it; now it is refused naming the file and the pixel, nothing written."""
+    lx, ly = np.meshgrid(np.arange(5.0), np.arange(3.0))
+    for bad in (np.nan, np.inf):
+        ry = ly.copy()
+        ry[2, 1] = bad
+        with pytest.raises(CalibrationError, match=rf"^{re.escape(str(tmp_path / 's_right_y_map.txt'))}: the right y "
+                                                   r"map holds 1 NaN/inf value\(s\) \(the first at x = 1, y = 2\).* "
+                                                   r"no map was written$"):
+            write_rectification_maps(tmp_path, "s", lx, ly, lx, ry)
+        assert list(tmp_path.iterdir()) == []
+    write_rectification_maps(tmp_path, "s", lx, ly, lx, ly)
+    np.testing.assert_array_equal(read_rectification_maps(tmp_path, "s").right_y, ly)
