@@ -58,6 +58,7 @@ __all__ = [
     "distort_equidistant",
     "distort_radtan",
     "distortion_note",
+    "dsec_rectification",
     "find_camchain",
     "has_calibration_maps",
     "parse_simple_yaml",
@@ -667,6 +668,22 @@ def rectify_events(events: Events, map_x, map_y, *, drop_outside: bool = True, o
         keep &= (xr >= -0.5) & (xr <= cw - 0.5) & (yr >= -0.5) & (yr <= ch - 0.5)
     return Events(xr[keep].astype(np.float32), yr[keep].astype(np.float32), events.t[keep].copy(),
                   events.p[keep].copy(), (ch, cw) if drop_outside else None)
+
+
+def dsec_rectification(map_path, sensor_size: tuple[int, int]):
+    """``rectify(events) -> events``: the rectification by DSEC's ``rectify_map.h5``
+    (:func:`cmax.dsec.read_rectify_map`) of raw events on a sensor of ``sensor_size`` (H, W), by
+    :func:`rectify_events`: coordinates rectified, the events beyond the rectified image (the map's, i.e. the
+    sensor's, size; more than half a pixel past its border) dropped. The one rectification of DSEC events: ``cmax
+    solve --rectify-map``, ``cmax predict --rectify-map`` and training on rectified events
+    (:class:`learned.dataset.EventWindowDataset`'s ``rectify_maps``) all call it.
+    :class:`cmax.dsec.DsecFormatError` for a map file that cannot be read or is not of ``sensor_size``."""
+    from functools import partial
+
+    from cmax.dsec import read_rectify_map
+
+    map_x, map_y = read_rectify_map(map_path, tuple(int(v) for v in sensor_size))
+    return partial(rectify_events, map_x=map_x, map_y=map_y)
 
 
 def covering_canvas(*maps, margin_px: int = 1) -> tuple[tuple[int, int], tuple[int, int]]:

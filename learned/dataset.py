@@ -22,11 +22,12 @@ A sample (dict): ``volume`` (B, h, w) float32; ``x``, ``y`` (n,) float32 crop co
 adds ``offsets`` (B + 1,), the layout the loss op expects.
 
 Rectified events (``rectify_maps``: DSEC's ``rectify_map.h5`` of each ``events.h5``, ``cmax train --rectify-map``):
-a sample's N raw events are rectified first by :func:`dsec_rectification`, the very function ``cmax predict
---rectify-map`` passes its inputs through (:func:`learned.predict.network_input`): each raw pixel to its rectified
-(x, y), the events the map sends beyond the rectified image (of the sensor's size; more than half a pixel past its
-border) dropped. The crop, the volume's span ``[t0, t1]`` (the first and last of the events the map kept) and
-``tau`` are then taken of those, as predict takes them, so the network trains on the inputs it is fed on DSEC.
+a sample's N raw events are rectified first by :func:`eval.calibration.dsec_rectification`, the very function
+``cmax predict --rectify-map`` passes its inputs through (:func:`learned.predict.network_input`): each raw pixel
+to its rectified (x, y), the events the map sends beyond the rectified image (of the sensor's size; more than half
+a pixel past its border) dropped. The crop, the volume's span ``[t0, t1]`` (the first and last of the events the
+map kept) and ``tau`` are then taken of those, as predict takes them, so the network trains on the inputs it is
+fed on DSEC.
 
 Bad event values: each file's events are checked at evenly spaced rows as the dataset opens it
 (:func:`check_event_sample`: a file wrong throughout is refused before a run writes anything, without
@@ -43,7 +44,6 @@ from __future__ import annotations
 
 import os
 from collections.abc import Sequence
-from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -58,7 +58,7 @@ from ._checks import image_size, is_count
 from .ops import offsets_from_sizes
 from .volume import event_volume
 
-__all__ = ["EventWindowDataset", "check_event_sample", "collate_event_windows", "dsec_rectification",
+__all__ = ["EventWindowDataset", "check_event_sample", "collate_event_windows",
            "open_event_file"]
 
 #: Events read from each data file as a dataset opens it (evenly spaced; the first and the last among them).
@@ -73,21 +73,6 @@ def open_event_file(path: str | os.PathLike, camera: str = "left"):
     from cmax.dsec import DsecEvents, is_dsec_file
 
     return DsecEvents(path) if is_dsec_file(path) else MvsecData(path, camera)
-
-
-def dsec_rectification(map_path: str | os.PathLike, sensor_size: tuple[int, int]):
-    """``rectify(events) -> events``: the rectification by DSEC's ``rectify_map.h5``
-    (:func:`cmax.dsec.read_rectify_map`) of raw events on a sensor of ``sensor_size`` (H, W), by
-    :func:`eval.calibration.rectify_events`: coordinates rectified, the events beyond the rectified image (the
-    map's, i.e. the sensor's, size; more than half a pixel past its border) dropped. The one rectification of the
-    flow network's inputs: ``cmax predict --rectify-map`` and training on rectified events
-    (:class:`EventWindowDataset`'s ``rectify_maps``) both call it. :class:`cmax.dsec.DsecFormatError` for a map
-    file that cannot be read or is not of ``sensor_size``."""
-    from cmax.dsec import read_rectify_map
-    from eval.calibration import rectify_events
-
-    map_x, map_y = read_rectify_map(map_path, tuple(int(v) for v in sensor_size))
-    return partial(rectify_events, map_x=map_x, map_y=map_y)
 
 
 def check_event_sample(data: MvsecData, count: int = SAMPLE_CHECK_EVENTS) -> None:
@@ -139,7 +124,8 @@ class EventWindowDataset(Dataset):
             --rectify-map MAP --window-events num_events``: the result's ``flow_grid = "rectified"``).
         rectify_maps: optional, one DSEC ``rectify_map.h5`` per data file (same order; DSEC gives one per sequence),
             each data file then a DSEC ``events.h5`` whose samples are rectified by its map
-            (:func:`dsec_rectification`; the module docstring), on the rectified image of the sensor's size.
+            (:func:`eval.calibration.dsec_rectification`; the module docstring), on the rectified image of the
+            sensor's size.
 
     Raises:
         FileNotFoundError: a file does not exist.
@@ -352,9 +338,11 @@ _EVENT_KEYS = ("x", "y", "tau", "pol", "p")
 
 
 def _rectifier(map_path: Path, data_path: Path, data):
-    """:func:`dsec_rectification` of ``map_path`` for the open data file ``data`` (at ``data_path``): a ValueError
-    naming the option where the data file is not DSEC's, or the map is missing, unreadable or of another size."""
+    """:func:`eval.calibration.dsec_rectification` of ``map_path`` for the open data file ``data`` (at
+    ``data_path``): a ValueError naming the option where the data file is not DSEC's, or the map is missing,
+    unreadable or of another size."""
     from cmax.dsec import DsecEvents, DsecFormatError
+    from eval.calibration import dsec_rectification
 
     where = "rectify_maps (cmax train --rectify-map)"
     if not isinstance(data, DsecEvents):

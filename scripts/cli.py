@@ -1148,12 +1148,10 @@ _FLAGGED_BEFORE_GYRO = frozenset({"zero_duration", "too_few_events", "too_few_pi
 def _on_rectified_grid(solver, map_path, sensor_size):
     """(``solver`` on the events rectified by a DSEC ``rectify_map.h5``, its outputs on the rectified image:
     :class:`cmax.rectified.OnRectifiedGrid`; the result's attributes saying so)."""
-    from cmax.dsec import read_rectify_map
     from cmax.rectified import OnRectifiedGrid
-    from eval.calibration import rectify_events
+    from eval.calibration import dsec_rectification
 
-    map_x, map_y = read_rectify_map(map_path, tuple(sensor_size))
-    return (OnRectifiedGrid(solver, partial(rectify_events, map_x=map_x, map_y=map_y)),
+    return (OnRectifiedGrid(solver, dsec_rectification(map_path, sensor_size)),
             {"rectify_map_file": str(Path(map_path).resolve()), "flow_grid": "rectified"})
 
 
@@ -1801,7 +1799,7 @@ def _predict_event_file(args) -> int:
         print(f"cmax: note: {note}", file=sys.stderr)
     rectify, rectify_attrs = None, None
     if args.rectify_map is not None:
-        from learned.dataset import dsec_rectification
+        from eval.calibration import dsec_rectification
 
         rectify = dsec_rectification(args.rectify_map, source.sensor_size)  # (as cmax train --rectify-map's samples)
         rectify_attrs = {"rectify_map_file": str(Path(args.rectify_map).resolve()), "flow_grid": "rectified"}

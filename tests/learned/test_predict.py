@@ -285,9 +285,12 @@ def test_an_event_file_with_listed_windows_predicts_as_the_mvsec_file(setup, tmp
     d = tmp_path / "dsec"
     assert main(["convert", str(paths["data"]), "--to", "dsec", "--out", str(d), "--gt", str(paths["gt"]),
                  "--calib", str(paths["calib_dir"])]) == 0
-    rc = main(["predict", "--checkpoint", str(ckpt_path), "--data", str(d / "events.h5"), "--windows",
-               str(d / "flow" / "forward_timestamps.txt"), "--rectify-map", str(d / "rectify_map.h5"),
-               "--sensor-size", *map(str, size), "--full-sensor", "--out", str(tmp_path / "d.h5"), "--no-progress"])
+    with pytest.warns(UserWarning, match="the network was trained on raw .unrectified. events and is fed "
+                                         "rectified ones here"):
+        rc = main(["predict", "--checkpoint", str(ckpt_path), "--data", str(d / "events.h5"), "--windows",
+                   str(d / "flow" / "forward_timestamps.txt"), "--rectify-map", str(d / "rectify_map.h5"),
+                   "--sensor-size", *map(str, size), "--full-sensor", "--out", str(tmp_path / "d.h5"),
+                   "--no-progress"])
     assert rc == 0, capsys.readouterr().err
     rd = read_result(tmp_path / "d.h5", load_flow=False)
     assert rd.attrs["flow_grid"] == "rectified" and rd.attrs["input_format"] == "dsec"
@@ -296,9 +299,10 @@ def test_an_event_file_with_listed_windows_predicts_as_the_mvsec_file(setup, tmp
 
     with h5py.File(d / "rectify_map.h5", "r+") as f:
         f["rectify_map"][...] = -100.0
-    assert main(["predict", "--checkpoint", str(ckpt_path), "--data", str(d / "events.h5"), "--windows",
-                 str(d / "flow" / "forward_timestamps.txt"), "--rectify-map", str(d / "rectify_map.h5"),
-                 "--sensor-size", *map(str, size), "--out", str(tmp_path / "gone.h5"), "--no-progress"]) == 0
+    with pytest.warns(UserWarning, match="trained on raw"):
+        assert main(["predict", "--checkpoint", str(ckpt_path), "--data", str(d / "events.h5"), "--windows",
+                     str(d / "flow" / "forward_timestamps.txt"), "--rectify-map", str(d / "rectify_map.h5"),
+                     "--sensor-size", *map(str, size), "--out", str(tmp_path / "gone.h5"), "--no-progress"]) == 0
     gone = read_result(tmp_path / "gone.h5", load_flow=False)
     assert set(gone.status) == {"too_few_events"} and not np.any(gone.extras["input_num_events"])
     assert main(["evaluate-dsec-flow", "--pred", str(tmp_path / "d.h5"), "--gt", str(d / "flow")]) == 0
