@@ -1358,9 +1358,16 @@ def read_camchain(yaml_path) -> StereoCalibration:
 
 
 def _fmt(v) -> str:
+    """A number as YAML 1.1 and 1.2 readers both take it as one: the shortest round-trip digits, the mantissa
+    with a point (``1e-05``, without one, is a string to PyYAML's YAML 1.1 float rule), ``.inf`` / ``.nan``."""
     if isinstance(v, (int, np.integer)) and not isinstance(v, bool):
         return str(int(v))
-    return repr(float(v))
+    f = float(v)
+    if not np.isfinite(f):
+        return ".nan" if np.isnan(f) else (".inf" if f > 0 else "-.inf")
+    text = repr(f)
+    mantissa, e, exponent = text.partition("e")
+    return (mantissa if "." in mantissa else mantissa + ".0") + e + exponent
 
 
 def _plain(v):

@@ -234,6 +234,31 @@ def test_camchain_round_trip_exact(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["cc.yaml"]
 
 
+def test_written_numbers_are_numbers_to_yaml_11_readers(tmp_path):
+    """write_camchain wrote floats as repr() does: 1e-05 and 1e+16 have no point in the mantissa, and YAML 1.1's
+    float rule (PyYAML's, which Kalibr's and ROS's Python tools read camchains with) takes them as strings. Every
+    number written now matches YAML 1.1's int or float rule (tokens checked here against the rules as the YAML
+    1.1 spec's float and int types give them), and reads back to the same float."""
+    import dataclasses
+    import re
+
+    yaml11_float = re.compile(r"^[-+]?([0-9][0-9_]*)?\.[0-9.]*([eE][-+][0-9]+)?$"
+                              r"|^[-+]?\.(inf|Inf|INF)$|^\.(nan|NaN|NAN)$")
+    yaml11_int = re.compile(r"^[-+]?(0|[1-9][0-9_]*)$")
+    left = dataclasses.replace(MVSEC_INDOOR_FLYING_LEFT, distortion_coeffs=np.array([1e-05, -2.5e-07, 1e16, 5e-324]),
+                               extras={"timeshift_cam_imu": 3e-05, "rate": 1000})
+    st = StereoCalibration(left, MVSEC_INDOOR_FLYING_RIGHT)
+    path = write_camchain(tmp_path / "cc.yaml", st)
+    text = path.read_text()
+    tokens = [t for t in re.findall(r"[-+.0-9][-+.0-9eEinfa_]*", text) if any(c.isdigit() for c in t)]
+    assert "1.0e-05" in text and "1.0e+16" in text and "5.0e-324" in text
+    for t in tokens:
+        assert yaml11_float.match(t) or yaml11_int.match(t), t
+    back = read_camchain(path)
+    np.testing.assert_array_equal(back.left.distortion_coeffs, left.distortion_coeffs)
+    assert back.left.extras["timeshift_cam_imu"] == 3e-05 and back.left.extras["rate"] == 1000
+
+
 @pytest.mark.parametrize("edit, message", [
     (lambda s: s.replace("  intrinsics: [226.38018519795807, 226.15002947047415, 173.6470807871759, "
                          "133.73271487507847]\n", ""), "missing key cam0/intrinsics"),
