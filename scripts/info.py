@@ -284,6 +284,10 @@ def _checkpoint(path: Path) -> dict:
            if isinstance(ckpt.get("model"), dict) else None,
            "config": {k: config[k] for k in ("num_events", "crop", "num_bins", "batch_size", "lr", "seed", "data")
                       if k in config}}
+    # the inputs' grid, where it is not the raw one (cmax predict warns where it is fed the other)
+    for key in ("rectify_maps", "rectify"):
+        if config.get(key):
+            out["config"][key] = config[key]
     return out
 
 

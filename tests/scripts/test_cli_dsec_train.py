@@ -94,6 +94,8 @@ def test_training_samples_are_predicts_rectified_inputs(seq, tmp_path, capsys):
     assert rc == 0, err
     ckpt = load_checkpoint(run / "checkpoint.pt")
     assert ckpt["config"]["rectify_maps"] == [str(rmap.resolve())]
+    rc, out, _ = cli(capsys, "info", run / "checkpoint.pt")  # (the grid it trained on, as predict must feed it)
+    assert rc == 0 and f"rectify_maps = ['{rmap.resolve()}']" in out
     raw = EventWindowDataset(events, num_events=N, crop=CROP, num_bins=5)
     ds = EventWindowDataset(events, num_events=N, crop=CROP, num_bins=5, rectify_maps=[rmap])
     assert ds.sensor_sizes == raw.sensor_sizes and len(ds) == len(raw) >= 4
