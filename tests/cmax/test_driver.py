@@ -402,19 +402,20 @@ def test_a_dead_worker_stops_the_run_cleanly_and_resume_completes_it(tmp_path):
     _assert_same_files(out, tmp_path / "ref.h5")
 
 
-_KILLED_PARENT = """
+#: a --jobs 2 run whose two workers write their pids to argv[1] and then sleep (the result: argv[2])
+_SLEEPING_RUN = """
 import os, sys, time
 from functools import partial
 from cmax.driver import InMemorySource, run_windows, windows_by_time
 from tests.cmax.test_driver import _events, fake_solver
 
-def slow(events, t0, t1, size, pids):
+def sleep(events, t0, t1, size, pids):
     with open(pids, "a") as fh:
         fh.write(f"{os.getpid()}\\n")
     time.sleep(60)
 
 ev = _events()
-run_windows(partial(slow, pids=sys.argv[1]), InMemorySource(ev), windows_by_time(ev, 0.02), sys.argv[2], jobs=2,
+run_windows(partial(sleep, pids=sys.argv[1]), InMemorySource(ev), windows_by_time(ev, 0.02), sys.argv[2], jobs=2,
             progress=False)
 """
 
@@ -427,7 +428,7 @@ def test_workers_die_with_a_parent_killed_outright(tmp_path):
 
     pids = tmp_path / "pids.txt"
     root = Path(__file__).resolve().parents[2]
-    parent = subprocess.Popen([sys.executable, "-c", _KILLED_PARENT, str(pids), str(tmp_path / "r.h5")], cwd=root,
+    parent = subprocess.Popen([sys.executable, "-c", _SLEEPING_RUN, str(pids), str(tmp_path / "r.h5")], cwd=root,
                               env={**os.environ, "PYTHONPATH": str(root)})
     deadline = time.time() + 120
     while time.time() < deadline and (not pids.exists() or len(pids.read_text().split()) < 2):
@@ -454,23 +455,6 @@ def test_workers_die_with_a_parent_killed_outright(tmp_path):
     assert left == []  # before, both waited on the dead parent's queue for ever
 
 
-_HOLDING_RUN = """
-import os, sys, time
-from functools import partial
-from cmax.driver import InMemorySource, run_windows, windows_by_time
-from tests.cmax.test_driver import _events, fake_solver
-
-def held(events, t0, t1, size, pids):
-    with open(pids, "a") as fh:
-        fh.write(f"{os.getpid()}\\n")
-    time.sleep(60)
-
-ev = _events()
-run_windows(partial(held, pids=sys.argv[1]), InMemorySource(ev), windows_by_time(ev, 0.02), sys.argv[2], jobs=2,
-            progress=False)
-"""
-
-
 def test_a_second_run_on_the_same_result_is_refused_and_a_killed_runs_lock_holds_nothing(tmp_path):
     """Two runs on one --out were not kept apart: a resume started beside a run solved the same windows, and
     whichever finished first removed the parts folder the other still wrote to."""
@@ -485,7 +469,7 @@ def test_a_second_run_on_the_same_result_is_refused_and_a_killed_runs_lock_holds
     out = tmp_path / "r.h5"
     pids = tmp_path / "pids.txt"
     root = Path(__file__).resolve().parents[2]
-    holder = subprocess.Popen([sys.executable, "-c", _HOLDING_RUN, str(pids), str(out)], cwd=root,
+    holder = subprocess.Popen([sys.executable, "-c", _SLEEPING_RUN, str(pids), str(out)], cwd=root,
                               env={**os.environ, "PYTHONPATH": str(root)})
     try:
         deadline = time.time() + 120
