@@ -32,9 +32,10 @@ from cmax.locks import exclusive_lock
 with exclusive_lock(sys.argv[1], "x.lock", lambda holder, path: RuntimeError(holder)):
     child = os.fork()
     if child == 0:  # a worker forked while the lock is held, outliving its parent
+        os.write(1, b"forked\\n")  # (after os.fork's at-fork handlers have run here; one write: lines whole)
         time.sleep(60)
         os._exit(0)
-    print(child, flush=True)
+    os.write(1, f"{child}\\n".encode())
     time.sleep(60)
 """
 
@@ -55,7 +56,11 @@ def test_a_forked_child_does_not_keep_its_parents_lock(tmp_path):
                               stdout=subprocess.PIPE, env={**os.environ, "PYTHONPATH": str(root)})
     child = None
     try:
-        child = int(parent.stdout.readline())
+        # the parent's line (the child's pid) and the child's own, in either order: the child's says that its
+        # at-fork handler has run (before, the parent could be killed while the child had not yet run at all)
+        lines = sorted(parent.stdout.readline().strip() for _ in range(2))
+        assert lines[1] == "forked", lines
+        child = int(lines[0])
         with pytest.raises(Refused, match=rf"^process {parent.pid} on .* holds {tmp_path / 'x.lock'}$"), \
                 exclusive_lock(tmp_path, "x.lock", _refused):
             pass
