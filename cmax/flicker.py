@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ._solver_wrapper import ForwardsSolverTraits
 from .events import Events, _number, check_events
 
 __all__ = ["FlickerFiltered", "detect_flicker_frequency", "flicker_coherence", "flicker_pixels",
@@ -166,7 +167,7 @@ def _subset(events: Events, keep: np.ndarray) -> Events:
 
 
 @dataclass(frozen=True)
-class FlickerFiltered:
+class FlickerFiltered(ForwardsSolverTraits):
     """A solver (``solve(events, t0_s, t1_s, sensor_size)``) whose windows are flicker-filtered first.
 
     The result gains ``flicker_pixels`` (number of pixels removed) in its extras when it has an
@@ -177,16 +178,6 @@ class FlickerFiltered:
     frequency_hz: float | None = None
     min_events: int = 4
     min_coherence: float = 0.6
-
-    @property
-    def takes_reference_time(self) -> bool:
-        """As the wrapped solver (``cmax.driver`` passes ``reference_t0_s`` then)."""
-        return bool(getattr(self.solver, "takes_reference_time", False))
-
-    @property
-    def warm_chain(self) -> int:
-        """As the wrapped solver (``cmax.driver`` solves its warm-start chains in order then)."""
-        return int(getattr(self.solver, "warm_chain", 0))
 
     def __call__(self, events: Events, t0_s: float, t1_s: float, sensor_size=None, **kwargs):
         kept, mask, _ = remove_flicker(events, self.frequency_hz, self.min_events, self.min_coherence)

@@ -39,6 +39,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ._arrays import real_f64
+from ._solver_wrapper import ForwardsSolverTraits
 from .camera import PinholeCamera
 from .events import Events, _number, _whole_size
 from .loss_kernels import sample
@@ -89,7 +90,7 @@ class RectifiedEventSource:
 
 
 @dataclass(frozen=True, eq=False)
-class OnRectifiedGrid:
+class OnRectifiedGrid(ForwardsSolverTraits):
     """``solver`` (``solve(events, t0_s, t1_s, sensor_size, ...)``) run on the window's events rectified by
     ``rectify`` (raw events -> rectified events on an image of the raw sensor's size), its outputs left on the
     rectified grid: where DSEC's optical-flow GT is (``cmax solve --rectify-map``). :class:`RectifiedSolver`
@@ -97,17 +98,6 @@ class OnRectifiedGrid:
 
     solver: object
     rectify: Callable[[Events], Events]
-
-    @property
-    def takes_reference_time(self) -> bool:
-        """As the wrapped solver (``cmax.driver`` passes ``reference_t0_s`` then)."""
-        return bool(getattr(self.solver, "takes_reference_time", False))
-
-    @property
-    def warm_chain(self) -> int:
-        """As the wrapped solver (``EgomotionConfig.warm_chain``: ``cmax.driver`` solves each chain's windows in
-        order and passes ``previous`` then; without it a wrapped warm start was silently off)."""
-        return int(getattr(self.solver, "warm_chain", 0))
 
     def __call__(self, events: Events, t0_s: float, t1_s: float, sensor_size=None, **kwargs):
         return self.solver(self.rectify(events), t0_s, t1_s, sensor_size, **kwargs)
@@ -276,7 +266,7 @@ class RawGrid:
 
 
 @dataclass(frozen=True, eq=False)
-class RectifiedSolver:
+class RectifiedSolver(ForwardsSolverTraits):
     """``solver`` (``solve(events, t0_s, t1_s, sensor_size, ...)``, an egomotion result) run on the window's
     events rectified by ``rectify`` (raw events -> rectified events), its dense flow and (Hc, Wc) outputs
     returned on the raw grid (module docstring). ``map_x``, ``map_y``: (H, W) rectified coordinates of each
@@ -300,17 +290,6 @@ class RectifiedSolver:
             raise TypeError(f"camera must be a cmax.camera.PinholeCamera or None, got {type(self.camera).__name__}")
         object.__setattr__(self, "_grid", RawGrid(self.map_x, self.map_y, self.depth_ratio, self.offset,
                                                   self.canvas_size))
-
-    @property
-    def takes_reference_time(self) -> bool:
-        """As the wrapped solver (``cmax.driver`` passes ``reference_t0_s`` then)."""
-        return bool(getattr(self.solver, "takes_reference_time", False))
-
-    @property
-    def warm_chain(self) -> int:
-        """As the wrapped solver (``EgomotionConfig.warm_chain``: ``cmax.driver`` solves each chain's windows in
-        order and passes ``previous`` then; without it a wrapped warm start was silently off)."""
-        return int(getattr(self.solver, "warm_chain", 0))
 
     def __call__(self, events: Events, t0_s: float, t1_s: float, sensor_size=None, **kwargs):
         # (the raw sensor's size is asked of the raw grid; the solver gets the canvas's)
