@@ -343,9 +343,14 @@ class MvsecData(LazyHdf5):
     @property
     def image_event_inds(self) -> np.ndarray:
         """(M,) int64 ``image_raw_event_inds``: index of the last event before each frame (-1: none)."""
+        return self._event_inds()
+
+    def _event_inds(self, range_checked: bool = True) -> np.ndarray:
+        """``image_raw_event_inds`` as int64, checked to be non-decreasing and, where ``range_checked``, to lie in
+        [-1, N - 1] (:meth:`frame_windows` checks the indices it uses itself)."""
         inds = np.asarray(self._read("image_raw_event_inds"), dtype=np.int64)
         if inds.size:
-            if inds.min() < -1 or inds.max() > self.num_events - 1:
+            if range_checked and (inds.min() < -1 or inds.max() > self.num_events - 1):
                 raise self._err("image_raw_event_inds", f"values must lie in [-1, N-1] = [-1, "
                                 f"{self.num_events - 1}], got [{inds.min()}, {inds.max()}]")
             if np.any(np.diff(inds) < 0):
@@ -467,22 +472,26 @@ class MvsecData(LazyHdf5):
         if step < 1:
             raise ValueError(f"step must be >= 1 frame, got {step}")
         ts = self.image_ts
-        inds = self.image_event_inds
+        inds = self._event_inds(range_checked=False)
         m = ts.shape[0]
         if inds.shape[0] != m:
             raise self._err("image_raw_event_inds", f"has {inds.shape[0]} entries but image_raw_ts has {m}")
         last = m - dt if stop is None else min(stop, m - dt)
         frames = list(range(max(start, 0), max(last, 0), step))
         if frames:
-            bad = self._check_inds(ts, inds, sorted({frames[0], frames[-1] + dt, *np.linspace(
-                frames[0], frames[-1], 7).astype(int).tolist()}))
+            # an index outside [-1, N - 1] at a window's frame disagrees too: another convention's (searchsorted(t,
+            # ts) is N at a frame after the last event), whose windows come from the event times as any other
+            # disagreeing file's (image_event_inds refused the whole file for it)
+            needed = sorted({j for i in frames for j in (i, i + dt)})
+            outside = [j for j in needed if not -1 <= inds[j] <= self.num_events - 1]
+            bad = outside[0] if outside else self._check_inds(ts, inds, sorted({
+                frames[0], frames[-1] + dt, *np.linspace(frames[0], frames[-1], 7).astype(int).tolist()}))
             if bad is not None:
                 warnings.warn(f"{self.path}: {_group_key(self.camera, 'image_raw_event_inds')}: frame {bad}: "
                               f"index {int(inds[bad])} is not the last event before the frame time "
                               f"{float(ts[bad])!r} (expected searchsorted(t, ts) - 1); finding the windows' events "
                               "from the event times instead", stacklevel=2)
                 self._check_sorted_sample()  # searching the times needs them sorted
-                needed = sorted({j for i in frames for j in (i, i + dt)})
                 inds = inds.copy()
                 for j in needed:
                     inds[j] = self.search_time(ts[j]) - 1

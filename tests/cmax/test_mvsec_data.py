@@ -130,6 +130,34 @@ def test_frame_windows_refuse_frame_counts_that_are_not_integers(tmp_path):
         assert [w[:2] for w in windows] == [(ts[1], ts[3]), (ts[4], ts[6])]
 
 
+def test_frame_windows_of_indices_of_another_convention_past_the_last_event(tmp_path):
+    """``image_raw_event_inds`` written as ``searchsorted(t, ts)`` (the first event at or after each frame, not the
+    last one before it) is N at a frame after the last event: the windows come from the event times, with the
+    warning of any other disagreeing index, as where no frame follows the last event (the out-of-range index was
+    an error that refused the whole file). The property itself still holds the documented range."""
+    path, ev, ts, _, _ = _sequence(tmp_path, right=False)
+    t = ev[:, 2]
+    later = np.append(ts, t[-1] + 0.01)  # a last frame after the last event
+
+    def other_convention(f):
+        for key, values in (("image_raw_ts", later), ("image_raw_event_inds", np.searchsorted(t, later))):
+            del f[f"davis/left/{key}"]
+            f[f"davis/left/{key}"] = values
+        del f["davis/left/image_raw"]
+
+    _edit(path, other_convention)
+    assert np.searchsorted(t, later)[-1] == len(t)
+    with MvsecData(path) as data:
+        for dt, step in ((1, 1), (3, 2)):
+            with pytest.warns(UserWarning, match=r"image_raw_event_inds: frame \d+: index \d+ is not the last event"):
+                windows = data.frame_windows(dt, step=step)
+            assert windows == [(later[i], later[i + dt], np.count_nonzero(t < later[i]),
+                                np.count_nonzero(t < later[i + dt])) for i in range(0, len(later) - dt, step)]
+        assert windows[-1][3] == len(t)
+        with pytest.raises(MvsecFormatError, match=r"image_raw_event_inds: values must lie in \[-1, N-1\]"):
+            _ = data.image_event_inds
+
+
 def test_pickles_as_path_and_reopens(tmp_path):
     path, ev, _, _, _ = _sequence(tmp_path)
     data = MvsecData(path, "left").open()
