@@ -38,7 +38,7 @@ import h5py
 import numpy as np
 
 from ._text import token_lines
-from .events import Events, EventsError, _number, _sensor_size, from_arrays, time_windows
+from .events import Events, EventsError, _number, _sensor_size, from_arrays, implausible_time, time_windows
 from .mvsec import LazyHdf5
 
 __all__ = ["DSEC_SENSOR_SIZE", "SENSOR_SIZE_ATTR", "DsecEvents", "DsecFormatError", "WindowSpans", "is_dsec_events",
@@ -97,7 +97,8 @@ class DsecEvents(LazyHdf5):
 
     Raises:
         DsecFormatError: missing or unreadable file, a missing key, arrays of different lengths or of no
-            numeric type, times that are not integers (the format's microseconds), a ``sensor_size`` attribute
+            numeric type, times that are not integers (the format's microseconds) or that lie centuries past now read
+            as microseconds (nanoseconds, say), a ``sensor_size`` attribute
             that is not two positive integers, a compression filter h5py lacks here; raised when the file is
             opened (:attr:`sensor_size` opens it where no size was given).
     """
@@ -174,7 +175,13 @@ class DsecEvents(LazyHdf5):
             self._offset_us = int(value.ravel()[0])
         self._stored_size = self._read_stored_size(f["events"])
         if self._n:  # (the first read: where a compression filter is missing, it fails here, once)
-            self._read_raw("t", 0, 1, f)
+            ends = np.concatenate([self._read_raw("t", i, i + 1, f) for i in (0, self._n - 1)])
+            # times that are no microseconds (nanoseconds since 1970 written as t): every window's span a thousandth
+            # of what was asked, its flow a thousand times too fast, unsaid (cmax.mvsec.seconds_problem's rule)
+            note = implausible_time(ends.astype(np.int64) + self._offset_us, "us")
+            if note is not None:
+                raise DsecFormatError(f"{self.path}: events/t: times (plus t_offset) {note}: a DSEC file's "
+                                      "t and t_offset are microseconds: write them in microseconds")
 
     def _read_stored_size(self, group: h5py.Group) -> tuple[int, int] | None:
         """The ``events`` group's ``sensor_size`` attribute (module docstring), checked; warns (once) where an

@@ -131,6 +131,23 @@ def test_bad_files_name_the_file_and_key(tmp_path):
         wide.events(0, 10)
 
 
+def test_times_that_are_no_microseconds_are_refused_on_opening(tmp_path):
+    """Nanoseconds since 1970 written as events/t (or a t_offset that makes them so) read as microseconds lie
+    47,000 years from now: every window of --window-ms 30 held 30 us of events and its flow came out a thousand
+    times too fast, unsaid. Refused on opening, naming the file, the key and the unit they read plausibly in (the
+    rule of MVSEC files' seconds); microseconds since 1970 (DSEC's t plus t_offset) are read as before."""
+    x, y, t, p = _arrays()
+    ns = t.astype(np.int64) * 1000 + 1_600_000_000_000_000_000
+    for name, times, offset in (("ns.h5", ns, None), ("ns_offset.h5", t.astype(np.int64) * 1000,
+                                                      1_600_000_000_000_000_000)):
+        src = DsecEvents(_write(tmp_path / name, x, y, times, p, offset=offset))
+        with pytest.raises(DsecFormatError, match=rf"{name}: events/t: times \(plus t_offset\) reach 1.6e\+12 s, "
+                                                  r".*as ns they reach 1.6e\+09 s.*microseconds"):
+            src.open()
+    ok = DsecEvents(_write(tmp_path / "us.h5", x, y, t.astype(np.int64) + OFFSET_US, p, offset=None))
+    assert ok.num_events == len(t) and ok.time_s(0) == (int(t[0]) + OFFSET_US) * 1e-6
+
+
 def test_unsorted_across_a_chunk_boundary(tmp_path, monkeypatch):
     monkeypatch.setattr(dsec, "_CHUNK", 100)
     x, y, t, p = _arrays()
