@@ -40,6 +40,7 @@ from .events import (
     Events,
     EventsError,
     _number,
+    _sensor_size,
     float_time_step,
     from_mvsec,
     implausible_time,
@@ -193,7 +194,10 @@ class MvsecData(LazyHdf5):
             raise MvsecFormatError(f"camera must be one of {_CAMERAS}, got {camera!r}")
         self.path = Path(path)
         self.camera = camera
-        self._requested_size = None if sensor_size is None else (int(sensor_size[0]), int(sensor_size[1]))
+        try:  # (int() truncated a size of (260.7, 346) to 260 x 346, and (0, 0) was "does not match the frames")
+            self._requested_size = _sensor_size(sensor_size)
+        except EventsError as exc:
+            raise MvsecFormatError(f"{self.path}: {exc}") from None
         self._file: h5py.File | None = None
         self._sensor_size: tuple[int, int] | None = None
         self._num_events: int | None = None

@@ -158,6 +158,16 @@ def test_frame_windows_of_indices_of_another_convention_past_the_last_event(tmp_
             _ = data.image_event_inds
 
 
+@pytest.mark.parametrize("size", [(12.5, 16), (0, 0), (12, 16, 3), ("12", "16"), (True, 16)])
+def test_a_sensor_size_that_is_no_two_positive_integers_is_refused(tmp_path, size):
+    """int() truncated (12.5, 16) to the frames' 12 x 16 unsaid, and a size of (0, 0) was said not to match the
+    frames; refused as DsecEvents refuses it, naming the file. Two whole numbers are taken (numpy's too)."""
+    path, *_ = _sequence(tmp_path, right=False)
+    with pytest.raises(MvsecFormatError, match=r"seq_data.hdf5: sensor_size must be \(height, width\), two positive"):
+        MvsecData(path, sensor_size=size)
+    assert MvsecData(path, sensor_size=(np.int64(H), 16.0)).sensor_size == (H, W)
+
+
 def test_pickles_as_path_and_reopens(tmp_path):
     path, ev, _, _, _ = _sequence(tmp_path)
     data = MvsecData(path, "left").open()
