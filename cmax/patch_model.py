@@ -77,17 +77,24 @@ class PatchGrid:
         return i0, i1, f
 
     def sampler(self, x: np.ndarray, y: np.ndarray) -> PatchSampler:
-        """Precomputed map from parameters to per-point flow for the points (x, y)."""
+        """Precomputed map from parameters to per-point flow for the points (x, y): two arrays of one shape,
+        taken flat (row-major), else a ValueError.
+
+        (The bilinear kernel read ``y[i]`` for every ``x[i]``: a shorter ``y`` was read past its end, unchecked;
+        the constant model broadcast a scalar ``y`` and gave 2-D points a sampler its flow could not use.)"""
         gh, gw = self.grid_shape
+        xs = np.asarray(x, dtype=np.float64)
+        ys = np.asarray(y, dtype=np.float64)
+        if xs.shape != ys.shape:
+            raise ValueError(f"the points' x and y must have one shape, got {xs.shape} and {ys.shape}")
+        xs, ys = np.ascontiguousarray(xs.ravel()), np.ascontiguousarray(ys.ravel())
         if self.model == "constant":
-            px = np.clip(np.floor(np.asarray(x, np.float64) / self.patch_size).astype(np.int64), 0, gw - 1)
-            py = np.clip(np.floor(np.asarray(y, np.float64) / self.patch_size).astype(np.int64), 0, gh - 1)
+            px = np.clip(np.floor(xs / self.patch_size).astype(np.int64), 0, gw - 1)
+            py = np.clip(np.floor(ys / self.patch_size).astype(np.int64), 0, gh - 1)
             idx = (py * gw + px)[:, None]
             wts = np.ones((idx.shape[0], 1))
         else:
-            idx, wts = _bilinear_sampler(np.ascontiguousarray(x, dtype=np.float64).ravel(),
-                                         np.ascontiguousarray(y, dtype=np.float64).ravel(),
-                                         float(self.patch_size), gh, gw)
+            idx, wts = _bilinear_sampler(xs, ys, float(self.patch_size), gh, gw)
         return PatchSampler(idx, wts, gh * gw)
 
     def dense(self, params: np.ndarray) -> np.ndarray:

@@ -372,6 +372,25 @@ def test_patch_model_vjp_is_the_transpose(model):
     np.testing.assert_allclose(dense[:, 20, 33], [f[0] for f in grid.sampler([33.0], [20.0]).flow(params)])
 
 
+@pytest.mark.parametrize("model", ["constant", "bilinear"])
+def test_patch_sampler_points_of_two_shapes_are_refused(model):
+    """The bilinear kernel read y[i] for every x[i]: a shorter y was read past its end (whatever lay in memory
+    there gave the flow), and the constant model broadcast a scalar y. 2-D points are taken flat by both
+    models (the constant one made a sampler whose flow was a numba TypingError)."""
+    grid = PatchGrid((40, 50), 8, model)
+    with pytest.raises(ValueError, match=r"x and y must have one shape, got \(10,\) and \(1,\)"):
+        grid.sampler(np.arange(10.0), np.array([3.0]))
+    with pytest.raises(ValueError, match=r"x and y must have one shape, got \(10,\) and \(\)"):
+        grid.sampler(np.arange(10.0), 3.0)
+    yy, xx = np.mgrid[0:6, 0:7] * 6.5
+    params = np.random.default_rng(0).normal(size=(2,) + grid.grid_shape)
+    u, v = grid.sampler(xx, yy).flow(params)
+    u1, v1 = grid.sampler(xx.ravel(), yy.ravel()).flow(params)
+    assert u.shape == (42,)
+    np.testing.assert_array_equal(u, u1)
+    np.testing.assert_array_equal(v, v1)
+
+
 def test_bilinear_model_interpolates_between_centres():
     grid = PatchGrid((32, 32), 16, "bilinear")
     params = np.zeros((2, 2, 2))
