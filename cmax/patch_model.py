@@ -202,6 +202,12 @@ class PatchSampler:
         return _gather(self.idx, self.wts, p[0], p[1])
 
     def vjp(self, grad_u: np.ndarray, grad_v: np.ndarray) -> np.ndarray:
-        """Gradient with respect to the (2, num_patches) parameters of sum(gu * u + gv * v)."""
-        return _scatter(self.idx, self.wts, np.ascontiguousarray(grad_u, dtype=np.float64),
-                        np.ascontiguousarray(grad_v, dtype=np.float64), self.num_patches)
+        """Gradient with respect to the (2, num_patches) parameters of sum(gu * u + gv * v); ``grad_u`` and
+        ``grad_v`` hold one value per point (else a ValueError: the kernel read past shorter ones)."""
+        n = self.idx.shape[0]
+        gu = np.ascontiguousarray(grad_u, dtype=np.float64).ravel()
+        gv = np.ascontiguousarray(grad_v, dtype=np.float64).ravel()
+        if gu.shape != (n,) or gv.shape != (n,):
+            raise ValueError(f"grad_u and grad_v must hold one value per point ({n}), got {np.shape(grad_u)} and "
+                             f"{np.shape(grad_v)}")
+        return _scatter(self.idx, self.wts, gu, gv, self.num_patches)

@@ -391,6 +391,19 @@ def test_patch_sampler_points_of_two_shapes_are_refused(model):
     np.testing.assert_array_equal(v, v1)
 
 
+@pytest.mark.parametrize("model", ["constant", "bilinear"])
+def test_patch_sampler_vjp_needs_one_gradient_per_point(model):
+    """The scatter kernel read grad_u[i] and grad_v[i] for every point without bounds checks: shorter
+    gradients were read past their end (a gradient of whatever lay in memory), a longer one cut short."""
+    sampler = PatchGrid((40, 50), 8, model).sampler(np.linspace(0, 49, 10), np.linspace(0, 39, 10))
+    for gu, gv, shapes in ((np.ones(3), np.ones(10), r"\(3,\) and \(10,\)"),
+                           (np.ones(10), np.ones(12), r"\(10,\) and \(12,\)"),
+                           (1.0, np.ones(10), r"\(\) and \(10,\)")):
+        with pytest.raises(ValueError, match=rf"one value per point \(10\), got {shapes}"):
+            sampler.vjp(gu, gv)
+    assert sampler.vjp(np.ones(10), np.zeros(10))[0].sum() == pytest.approx(10.0)
+
+
 def test_bilinear_model_interpolates_between_centres():
     grid = PatchGrid((32, 32), 16, "bilinear")
     params = np.zeros((2, 2, 2))
