@@ -171,13 +171,22 @@ class FlickerFiltered(ForwardsSolverTraits):
     """A solver (``solve(events, t0_s, t1_s, sensor_size)``) whose windows are flicker-filtered first.
 
     The result gains ``flicker_pixels`` (number of pixels removed) in its extras when it has an
-    ``extras`` dict field.
+    ``extras`` dict field. The settings are :func:`remove_flicker`'s, checked when the wrapper is made.
     """
 
     solver: object
     frequency_hz: float | None = None
     min_events: int = 4
     min_coherence: float = 0.6
+
+    def __post_init__(self) -> None:
+        # (checked only per window before: a run with a bad setting went on, each window flagged "error:
+        # ValueError: ..." by the driver, which never stops a run for one window)
+        if not callable(self.solver):
+            raise TypeError(f"FlickerFiltered.solver must be a solver (callable), got {type(self.solver).__name__}")
+        if self.frequency_hz is not None:
+            _frequency(self.frequency_hz)
+        _thresholds(self.min_events, self.min_coherence)
 
     def __call__(self, events: Events, t0_s: float, t1_s: float, sensor_size=None, **kwargs):
         kept, mask, _ = remove_flicker(events, self.frequency_hz, self.min_events, self.min_coherence)

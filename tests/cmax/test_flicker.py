@@ -172,3 +172,20 @@ def test_bad_settings_are_named_where_no_flicker_is_looked_at():
     kept, mask, f = remove_flicker(empty, 120.0)  # (good settings: still nothing to remove)
     assert len(kept) == 0 and not mask.any() and np.isnan(f)
     assert np.isnan(remove_flicker(ev, min_detection_score=1.1)[2])  # (that window's detection: not trusted)
+
+
+def test_the_wrapper_refuses_bad_settings_when_made():
+    """FlickerFiltered took any settings and checked them per window: in a run the driver flagged every window
+    "error: ValueError: ..." (one window's error never stops a run) instead of refusing the run."""
+    solver = lambda *a: None  # noqa: E731
+    for kwargs, error, match in (({"frequency_hz": -120.0}, ValueError, "frequency_hz must be a positive number"),
+                                 ({"frequency_hz": np.nan}, ValueError, "frequency_hz must be a positive number"),
+                                 ({"frequency_hz": "120"}, TypeError, "frequency_hz must be a real number"),
+                                 ({"min_events": 1}, ValueError, "min_events must be >= 2"),
+                                 ({"min_coherence": 0.0}, ValueError, "min_coherence in"),
+                                 ({"min_coherence": None}, TypeError, "min_coherence must be a real number")):
+        with pytest.raises(error, match=match):
+            FlickerFiltered(solver, **kwargs)
+    with pytest.raises(TypeError, match="FlickerFiltered.solver must be a solver"):
+        FlickerFiltered(None, 120.0)
+    assert FlickerFiltered(solver, 120, min_events=2, min_coherence=1.0).frequency_hz == 120
