@@ -284,6 +284,19 @@ class PatchFlowConfig:
             raise ValueError("final_context_rings and no_motion_exit_ratio must be >= 0")
         if not self.min_pixels >= 0:
             raise ValueError(f"min_pixels must be >= 0 (0: off), got {self.min_pixels}")
+        # (each was taken: a negative event count as 0, all events or no minimum; a negative min_improvement
+        # reported a solution that raised the loss as motion, one above 1 reported no motion for every window; a
+        # negative gain switched a patch or a block to a flow that scores worse; a negative
+        # affine_max_loss_increase asked the affine field to beat the patch field)
+        for name in ("search_max_events", "propagation_max_events", "search_min_events", "affine_max_loss_increase"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"PatchFlowConfig.{name} must be >= 0, got {getattr(self, name)!r}")
+        for name in ("min_improvement", "search_min_gain", "refine_min_gain"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ValueError(f"PatchFlowConfig.{name} must be a fraction in [0, 1], got {getattr(self, name)!r}")
+        if not isinstance(self.border_extrapolation, (bool, np.bool_)):  # (the string "False" was taken as True)
+            raise ValueError(f"PatchFlowConfig.border_extrapolation must be True or False, got "
+                             f"{self.border_extrapolation!r}")
 
     def to_attrs(self) -> dict:
         """Flat dict of plain values, for HDF5 attributes."""

@@ -271,6 +271,27 @@ def test_config_search_levels_must_name_patch_levels():
                     dither=(0.7, 0.7), search_levels=())
 
 
+@pytest.mark.parametrize("name, bad, message", [
+    ("search_max_events", -5, "must be >= 0"),  # (taken as 0: every event scored)
+    ("propagation_max_events", -1, "must be >= 0"),
+    ("search_min_events", -3, "must be >= 0"),
+    ("affine_max_loss_increase", -0.5, "must be >= 0"),
+    ("min_improvement", -1.0, r"must be a fraction in \[0, 1\]"),  # (a loss above zero flow's was motion)
+    ("min_improvement", 2.0, r"must be a fraction in \[0, 1\]"),  # (every window: no motion)
+    ("search_min_gain", -1.0, r"must be a fraction in \[0, 1\]"),  # (patches switched to worse flows)
+    ("refine_min_gain", -0.1, r"must be a fraction in \[0, 1\]"),
+    ("border_extrapolation", "False", "must be True or False"),  # (a non-empty string: True)
+])
+def test_config_values_taken_as_something_else_are_refused(name, bad, message):
+    """Each of these was accepted and meant something else in the solve: a negative event count all events or
+    no minimum, a negative min_improvement a solution worse than zero flow reported as motion (one above 1: no
+    motion for every window), a negative gain a switch to a flow that scores worse, the string "False" True."""
+    with pytest.raises(ValueError, match=rf"PatchFlowConfig.{name} {message}, got {re.escape(repr(bad))}"):
+        PatchFlowConfig(**{name: bad})
+    edge = {"border_extrapolation": np.False_} if name == "border_extrapolation" else {name: type(bad)(0)}
+    assert getattr(PatchFlowConfig(**edge), name) == list(edge.values())[0]
+
+
 def test_patches_at_flow_bound_counts_either_component_per_window():
     rng = np.random.default_rng(3)
     f = rng.uniform(-40.0, 40.0, (3, 2, 4, 5))  # px per s
