@@ -28,7 +28,7 @@ MODELS = ("constant", "bilinear")
 @dataclass(frozen=True)
 class PatchGrid:
     """Grid geometry: ``shape`` (H, W) of the image (two positive whole numbers, kept as ints), ``patch_size``
-    in pixels (a finite number >= 1), ``model``."""
+    in pixels (a finite number >= 1, kept as a float), ``model``."""
 
     shape: tuple[int, int]
     patch_size: float
@@ -48,6 +48,8 @@ class PatchGrid:
         patch = _number(self.patch_size, "patch_size")
         if not (np.isfinite(patch) and patch >= 1):
             raise ValueError(f"patch_size must be a finite number of pixels >= 1, got {self.patch_size!r}")
+        # (a 0-d array was taken and then unhashable: dense()'s cache of the pixel sampler raised a TypeError)
+        object.__setattr__(self, "patch_size", patch)
 
     @property
     def grid_shape(self) -> tuple[int, int]:

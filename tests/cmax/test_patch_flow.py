@@ -425,6 +425,17 @@ def test_patch_sampler_vjp_needs_one_gradient_per_point(model):
     assert sampler.vjp(np.ones(10), np.zeros(10))[0].sum() == pytest.approx(10.0)
 
 
+def test_patch_grid_keeps_its_patch_size_as_a_float():
+    """A 0-d array for patch_size passed the check and was kept: the grid was then unhashable, and dense()
+    (its pixel sampler is cached per grid) raised "unhashable type: 'numpy.ndarray'"."""
+    params = np.random.default_rng(1).normal(size=(2, 3, 4))
+    want = PatchGrid((40, 50), 16.0, "bilinear").dense(params)
+    for size in (np.array(16.0), np.int64(16), 16):
+        grid = PatchGrid((40, 50), size, "bilinear")
+        assert type(grid.patch_size) is float and grid.patch_size == 16.0
+        np.testing.assert_array_equal(grid.dense(params), want)
+
+
 def test_bilinear_model_interpolates_between_centres():
     grid = PatchGrid((32, 32), 16, "bilinear")
     params = np.zeros((2, 2, 2))
