@@ -163,6 +163,14 @@ def smooth_result_velocities(path: str | os.PathLike, sigma_s: float, *, unit: b
     from its neighbours' mean with other settings, or smoothed without ``refine`` after that (its
     rotations and flows were changed: solve it again)."""
     path = Path(path)
+    # (before the file is read, and as real numbers: True was a tolerance of 100 %, inf took any refined answer,
+    # a string reached the comparison's raw TypeError, and a None sigma float()'s, neither naming its argument)
+    sigma_s = _number(sigma_s, "sigma_s")
+    if not (np.isfinite(sigma_s) and sigma_s > 0):
+        raise ValueError(f"sigma_s must be a positive number of seconds, got {sigma_s}")
+    max_loss_increase = _number(max_loss_increase, "max_loss_increase")
+    if not (np.isfinite(max_loss_increase) and max_loss_increase >= 0):
+        raise ValueError(f"max_loss_increase must be a finite number >= 0, got {max_loss_increase}")
     keys = ("linear_velocity", "angular_velocity_rad_per_s", RAW_KEY)
     result = read_result(path, load_flow=False, extras=keys)
     raw = result.extras.get(RAW_KEY, result.extras.get("linear_velocity"))
@@ -174,8 +182,6 @@ def smooth_result_velocities(path: str | os.PathLike, sigma_s: float, *, unit: b
     if refine is not None and unit:
         raise ValueError(f"{path}: refining from the neighbours' mean needs metric velocities (the stereo method); "
                          "these are unit directions")
-    if not max_loss_increase >= 0:
-        raise ValueError(f"max_loss_increase must be >= 0, got {max_loss_increase}")
     old = result.attrs.get(POST_PROCESSING_KEY, {})
     settings = {"velocity_smoothing_sigma_s": float(sigma_s)}
     if refine is not None:

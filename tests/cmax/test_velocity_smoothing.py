@@ -254,3 +254,25 @@ def test_refined_in_worker_processes_as_in_one(tmp_path):
         np.testing.assert_array_equal(b.extras[key], a.extras[key])
     np.testing.assert_array_equal(b.flow_px_per_s, a.flow_px_per_s)
     np.testing.assert_array_equal(b.loss_after, a.loss_after)
+
+
+def test_result_file_settings_are_real_numbers_checked_before_the_file_is_read(tmp_path):
+    """max_loss_increase=True was taken as a tolerance of 100 % (and recorded as 1.0), inf took any refined
+    answer, a string reached a raw '>=' TypeError; a None sigma_s failed in float() without its name."""
+    path, _ = _result(tmp_path / "r.h5")
+    before = path.read_bytes()
+    refine = lambda k, omega, velocity: None  # noqa: E731
+    for kwargs, error, match in (({"max_loss_increase": True}, TypeError, "max_loss_increase must be a real number"),
+                                 ({"max_loss_increase": "0.02"}, TypeError, "max_loss_increase must be a real number"),
+                                 ({"max_loss_increase": np.inf}, ValueError, "max_loss_increase must be a finite"),
+                                 ({"max_loss_increase": -0.1}, ValueError, "max_loss_increase must be a finite"),
+                                 ({"sigma_s": None}, TypeError, "sigma_s must be a real number"),
+                                 ({"sigma_s": "0.1"}, TypeError, "sigma_s must be a real number"),
+                                 ({"sigma_s": 0.0}, ValueError, "sigma_s must be a positive number")):
+        with pytest.raises(error, match=match):
+            smooth_result_velocities(path, **{"sigma_s": 0.1, **kwargs}, refine=refine)
+        with pytest.raises(error, match=match):
+            smooth_result_velocities(tmp_path / "missing.h5", **{"sigma_s": 0.1, **kwargs})
+    assert path.read_bytes() == before
+    smooth_result_velocities(path, 1, refine=refine, max_loss_increase=0)  # (ints: fine)
+    assert read_result(path).attrs["post_processing"]["velocity_smoothing_max_loss_increase"] == 0.0
