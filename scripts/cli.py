@@ -783,6 +783,7 @@ def _check_solve_args(args) -> None:
         raise CliError("--out must not be the input file")
     _out_file(args.out)
     if not (args.resume or args.overwrite):  # (before the calibration and the stereo clock check are read)
+        _refuse_in_use(args.out, "cmax solve")
         if Path(args.out).exists():
             raise CliError(f"{args.out} exists; use resume to reuse it or overwrite to replace it "
                            "(`cmax solve --resume` / `--overwrite`)")
@@ -1410,6 +1411,16 @@ def _out_folder(path, option: str = "--out") -> None:
     _no_file_above(path, option)
 
 
+def _refuse_in_use(out, command: str) -> None:
+    """ResultInUseError (naming ``out`` and its lock's holder) where another run is writing the result ``out``
+    now, checked before the refusals of an existing result or parts folder: those would tell a second run to
+    ``--resume`` a run that is not unfinished but under way. Only where ``out`` or its parts exist (a run under
+    way has made its parts folder); the lock is held for the check alone, the run takes it again itself."""
+    if Path(out).exists() or parts_dir_for(out).exists():
+        with result_lock(out, command):
+            pass
+
+
 def _refuse_existing(paths, overwrite: bool, command: str) -> None:
     """CliError naming the first of ``paths`` that exists, unless ``overwrite`` (``cmax solve``'s rule:
     an existing output is never replaced without ``--overwrite``)."""
@@ -1840,6 +1851,7 @@ def _run_predict(args) -> int:
         raise CliError("--out must not be the --data file or the checkpoint")
     _out_file(args.out, example="pred.h5")
     if not args.resume:
+        _refuse_in_use(args.out, "cmax predict")
         _refuse_existing([args.out, parts_dir_for(args.out)], args.overwrite, "predict; --resume continues or keeps "
                          "a run of the same options")
     data_path = Path(args.data)

@@ -304,6 +304,31 @@ def test_solve_npz_by_time_with_figure(tmp_path, capsys):
     assert rc == 0 and "(0 solved now, 3 reused)" in stdout
 
 
+def test_a_second_run_on_a_result_under_way_is_told_so_not_to_resume_it(tmp_path, capsys):
+    """While a run writes a result (it holds RESULT.h5.lock and has made RESULT.h5.parts), a second cmax solve or
+    cmax predict on the same --out says that another run is writing it, naming the lock, instead of calling its
+    parts an unfinished run to --resume (which the lock would then refuse too); without the lock held, the parts
+    folder is an unfinished run as before."""
+    from cmax.driver import result_lock
+
+    npz = _npz(tmp_path)
+    out = tmp_path / "busy.h5"
+    parts = tmp_path / "busy.h5.parts"
+    parts.mkdir()
+    checkpoint = Path(__file__).resolve().parents[2] / "learned" / "checkpoints" / "flownet_quarter_sim.pt"
+    with result_lock(out):  # (another open of the lock file: refused as another process's would be)
+        rc, _, err = _run(capsys, npz, "--out", out, "--window-ms", 30)
+        assert rc == 2 and f"{out}: another run is writing this result file" in err and "busy.h5.lock" in err, err
+        assert "unfinished" not in err and "`cmax solve --out`" in err
+        rc = main(["predict", "--checkpoint", str(checkpoint), "--data", str(npz), "--windows", str(npz),
+                   "--out", str(out), "--no-progress"])
+        err = capsys.readouterr().err
+        assert rc == 2 and f"{out}: another run is writing this result file" in err and "`cmax predict --out`" in err
+    rc, _, err = _run(capsys, npz, "--out", out, "--window-ms", 30)
+    assert rc == 2 and "busy.h5.parts holds parts of an unfinished run; use resume" in err
+    assert not (tmp_path / "busy.h5.lock").exists() and not out.exists()
+
+
 def test_solve_notes_patches_whose_flow_reached_the_bound(tmp_path, capsys):
     """The patch flow is bounded by canvas_margin_px px per window; a window whose motion is faster came back
     clipped without a word (DSEC's 100 ms windows near a car's sides pass the default 48 px). The events move
