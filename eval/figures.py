@@ -3,9 +3,9 @@
 * :func:`save_window_figure`: one evaluated window: the event-count image, GT and predicted flow
   coloured by direction on the pixels with events (Middlebury colour wheel, :func:`eval.colors.flow_to_rgb`,
   with a colour-wheel inset; both panels share one saturation scale), the endpoint-error map on the
-  evaluated pixels, and, when the events are given, the image of warped events before (zero flow) and
-  after (predicted flow) motion compensation (paper eq. 4 with ``t_ref = t0``; images from
-  :func:`eval.figures_solve.warped_event_image`).
+  evaluated pixels (grey elsewhere, :data:`NOT_EVALUATED`), and, when the events are given, the image of
+  warped events before (zero flow) and after (predicted flow) motion compensation (paper eq. 4 with
+  ``t_ref = t0``; images from :func:`eval.figures_solve.warped_event_image`).
 * :func:`save_flow_figure`: a single flow field coloured by direction, with the inset.
 * :func:`save_flow_error_figure`: a predicted flow against a GT with a validity mask (DSEC's): the GT on its
   valid pixels, the prediction, and the endpoint-error map.
@@ -30,6 +30,7 @@ from eval.colors import color_wheel_image, flow_to_rgb
 from eval.figures_solve import warped_event_contrast, warped_event_image
 
 __all__ = [
+    "NOT_EVALUATED",
     "FigureError",
     "add_color_wheel_inset",
     "flow_panel",
@@ -75,6 +76,11 @@ def save_figure_png(fig, path: str | os.PathLike, dpi: int = 110) -> Path:
     finally:
         plt.close(fig)
     return path
+
+
+#: Colour of the pixels an error map does not evaluate: a grey, on none of the colour maps used (inferno's
+#: zero is black, so a black background would hide the evaluated pixels without error).
+NOT_EVALUATED = "0.55"
 
 
 def _flow(name: str, flow, shape=None) -> np.ndarray:
@@ -148,19 +154,19 @@ def save_flow_figure(path: str | os.PathLike, flow_px, mask=None, title: str | N
 
 
 def _error_panel(plt, fig, ax, gt, pred, mask, max_ee_px: float | None, label: str = "AEE") -> None:
-    """The endpoint error of ``pred`` against ``gt`` on ``mask`` (black elsewhere), its mean in the title; the
-    colour scale tops at ``max_ee_px`` (default the 99th percentile)."""
+    """The endpoint error of ``pred`` against ``gt`` on ``mask`` (grey elsewhere, :data:`NOT_EVALUATED`), its
+    mean in the title; the colour scale tops at ``max_ee_px`` (default the 99th percentile)."""
     ee = np.sqrt((pred[0] - gt[0]) ** 2 + (pred[1] - gt[1]) ** 2)
     ee_shown = np.where(mask & np.isfinite(ee), ee, np.nan)
     if max_ee_px is None:
         vals = ee_shown[np.isfinite(ee_shown)]
         max_ee_px = float(np.percentile(vals, 99)) if vals.size else 1.0
         max_ee_px = max_ee_px if max_ee_px > 0 else 1.0
-    cmap = plt.get_cmap("inferno").with_extremes(bad="black")
+    cmap = plt.get_cmap("inferno").with_extremes(bad=NOT_EVALUATED)
     im = ax.imshow(ee_shown, cmap=cmap, vmin=0, vmax=max_ee_px, interpolation="nearest")
     vals = ee[mask & np.isfinite(ee)]
     mean = f"{label} {vals.mean():.3f} px over {vals.size} px" if vals.size else "no evaluated pixel"
-    ax.set_title(f"endpoint error [px]\n{mean}", fontsize=8)
+    ax.set_title(f"endpoint error [px] (grey: not evaluated)\n{mean}", fontsize=8)
     ax.set_xticks([])
     ax.set_yticks([])
     fig.colorbar(im, ax=ax, fraction=0.046, pad=0.02)
@@ -253,7 +259,7 @@ def save_depth_figure(path: str | os.PathLike, gt_m, pred_m, event_mask, *, max_
     """PNG of one window's depth: GT and predicted depth [m] at the pixels with events (one colour scale,
     0 to the 99th percentile of the GT there, at most ``max_depth_m``), and the absolute error where GT
     depth is below ``max_depth_m`` (the pixels of the depth error at that threshold, whose mean the
-    panel's title gives).
+    panel's title gives; grey elsewhere, :data:`NOT_EVALUATED`).
 
     ``gt_m``, ``pred_m``: (H, W) metres (NaN / inf in GT: no GT; inf in the prediction: at infinity);
     ``event_mask``: (H, W) bool or event counts.
@@ -283,10 +289,10 @@ def save_depth_figure(path: str | os.PathLike, gt_m, pred_m, event_mask, *, max_
         fig.colorbar(im, ax=ax, fraction=0.046, pad=0.02, extend="max")
     vals = err[np.isfinite(err)]
     top = float(np.percentile(vals, 99)) if vals.size else 1.0
-    im = axes[2].imshow(err, cmap=plt.get_cmap("inferno").with_extremes(bad="black"), vmin=0,
+    im = axes[2].imshow(err, cmap=plt.get_cmap("inferno").with_extremes(bad=NOT_EVALUATED), vmin=0,
                         vmax=top if top > 0 else 1.0, interpolation="nearest")
     summary = f"mean {vals.mean():.3f} m over {vals.size} px" if vals.size else "no evaluated pixel"
-    axes[2].set_title(f"|error| [m], GT < {max_depth_m:g} m\n{summary}", fontsize=8)
+    axes[2].set_title(f"|error| [m], GT < {max_depth_m:g} m (grey: not evaluated)\n{summary}", fontsize=8)
     fig.colorbar(im, ax=axes[2], fraction=0.046, pad=0.02)
     for ax in axes:
         ax.set_xticks([])

@@ -4,6 +4,7 @@ colour-wheel inset, the error map, trajectories, bad shapes."""
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import matplotlib
 
@@ -365,3 +366,39 @@ def test_flow_panel_wheel_must_be_a_bool():
         assert not ax.child_axes
     finally:
         plt.close(fig)
+
+
+def _rgba(image) -> np.ndarray:
+    """(H, W, 4) colours an ``imshow`` image is drawn with (its colour map's bad colour where masked / NaN)."""
+    return np.asarray(image.to_rgba(image.get_array()), dtype=np.float64)
+
+
+def test_error_maps_tell_zero_error_from_pixels_not_evaluated(tmp_path, monkeypatch):
+    """inferno's zero is black: the pixels an error map does not evaluate are drawn in another colour, so an
+    evaluated pixel without error is not taken for one outside the mask (flow and depth error maps)."""
+    import eval.figures as figmod
+
+    captured = {}
+    real = figmod.save_figure_png
+
+    def spy(fig, path, dpi=110):
+        captured[Path(path).name] = fig.axes
+        return real(fig, path, dpi)
+
+    monkeypatch.setattr(figmod, "save_figure_png", spy)
+    gt, pred, _ = flows()
+    pred[:, :, : W // 2] = gt[:, :, : W // 2]  # exact on the left half
+    mask = np.zeros((H, W), bool)
+    mask[: H // 2] = True  # evaluated: the top half
+    save_window_figure(tmp_path / "w.png", gt, pred, np.ones((H, W)), mask)
+    rgba = _rgba(captured["w.png"][3].images[0])
+    exact, outside = rgba[0, 0, :3], rgba[-1, 0, :3]
+    assert np.abs(exact - outside).max() > 0.3  # (both black before)
+    np.testing.assert_allclose(outside, matplotlib.colors.to_rgb(figmod.NOT_EVALUATED))
+    assert "grey: not evaluated" in captured["w.png"][3].get_title()
+    depth = np.full((H, W), 10.0)
+    depth[H // 2:] = np.nan  # no GT: not evaluated
+    save_depth_figure(tmp_path / "d.png", depth, depth, np.ones((H, W), bool))
+    rgba = _rgba(captured["d.png"][2].images[0])  # (axes: the 3 panels, then their colour bars)
+    assert np.abs(rgba[0, 0, :3] - rgba[-1, 0, :3]).max() > 0.3
+    np.testing.assert_allclose(rgba[-1, 0, :3], matplotlib.colors.to_rgb(figmod.NOT_EVALUATED))
