@@ -155,7 +155,8 @@ def save_flow_figure(path: str | os.PathLike, flow_px, mask=None, title: str | N
 
 def _error_panel(plt, fig, ax, gt, pred, mask, max_ee_px: float | None, label: str = "AEE") -> None:
     """The endpoint error of ``pred`` against ``gt`` on ``mask`` (grey elsewhere, :data:`NOT_EVALUATED`), its
-    mean in the title; the colour scale tops at ``max_ee_px`` (default the 99th percentile)."""
+    mean in the title; the colour scale tops at ``max_ee_px`` (default the 99th percentile), its colour bar
+    with an arrow where larger errors are shown (in the top colour)."""
     ee = np.sqrt((pred[0] - gt[0]) ** 2 + (pred[1] - gt[1]) ** 2)
     ee_shown = np.where(mask & np.isfinite(ee), ee, np.nan)
     if max_ee_px is None:
@@ -169,7 +170,13 @@ def _error_panel(plt, fig, ax, gt, pred, mask, max_ee_px: float | None, label: s
     ax.set_title(f"endpoint error [px] (grey: not evaluated)\n{mean}", fontsize=8)
     ax.set_xticks([])
     ax.set_yticks([])
-    fig.colorbar(im, ax=ax, fraction=0.046, pad=0.02)
+    fig.colorbar(im, ax=ax, fraction=0.046, pad=0.02, extend=_extend(vals, max_ee_px))
+
+
+def _extend(vals: np.ndarray, top: float) -> str:
+    """The colour bar's ``extend``: an arrow at the top where some shown values lie above the scale's top
+    (drawn in the top colour: the bar would otherwise pass them for errors at most ``top``)."""
+    return "max" if vals.size and float(vals.max()) > top else "neither"
 
 
 def save_flow_error_figure(path: str | os.PathLike, gt_px, pred_px, valid, *, title: str | None = None,
@@ -289,11 +296,12 @@ def save_depth_figure(path: str | os.PathLike, gt_m, pred_m, event_mask, *, max_
         fig.colorbar(im, ax=ax, fraction=0.046, pad=0.02, extend="max")
     vals = err[np.isfinite(err)]
     top = float(np.percentile(vals, 99)) if vals.size else 1.0
+    top = top if top > 0 else 1.0
     im = axes[2].imshow(err, cmap=plt.get_cmap("inferno").with_extremes(bad=NOT_EVALUATED), vmin=0,
-                        vmax=top if top > 0 else 1.0, interpolation="nearest")
+                        vmax=top, interpolation="nearest")
     summary = f"mean {vals.mean():.3f} m over {vals.size} px" if vals.size else "no evaluated pixel"
     axes[2].set_title(f"|error| [m], GT < {max_depth_m:g} m (grey: not evaluated)\n{summary}", fontsize=8)
-    fig.colorbar(im, ax=axes[2], fraction=0.046, pad=0.02)
+    fig.colorbar(im, ax=axes[2], fraction=0.046, pad=0.02, extend=_extend(vals, top))
     for ax in axes:
         ax.set_xticks([])
         ax.set_yticks([])

@@ -402,3 +402,33 @@ def test_error_maps_tell_zero_error_from_pixels_not_evaluated(tmp_path, monkeypa
     rgba = _rgba(captured["d.png"][2].images[0])  # (axes: the 3 panels, then their colour bars)
     assert np.abs(rgba[0, 0, :3] - rgba[-1, 0, :3]).max() > 0.3
     np.testing.assert_allclose(rgba[-1, 0, :3], matplotlib.colors.to_rgb(figmod.NOT_EVALUATED))
+
+
+def test_error_colour_bars_show_that_larger_errors_are_clipped(tmp_path, monkeypatch):
+    """The error scales top at the 99th percentile (or ``max_ee_px``): the errors above it are drawn in the top
+    colour, and the colour bar says so with an arrow ("max"); a scale that holds every error has none."""
+    import eval.figures as figmod
+
+    captured = {}
+    real = figmod.save_figure_png
+
+    def spy(fig, path, dpi=110):
+        captured[Path(path).name] = fig.axes
+        return real(fig, path, dpi)
+
+    monkeypatch.setattr(figmod, "save_figure_png", spy)
+    gt, pred, _ = flows()
+    count = np.ones((H, W))
+    ee = np.sqrt(((pred - gt) ** 2).sum(0))
+    save_window_figure(tmp_path / "clip.png", gt, pred, count, max_ee_px=float(np.median(ee)))
+    save_window_figure(tmp_path / "all.png", gt, pred, count, max_ee_px=2.0 * float(ee.max()))
+    assert captured["clip.png"][3].images[0].colorbar.extend == "max"
+    assert captured["all.png"][3].images[0].colorbar.extend == "neither"
+    depth = np.full((H, W), 10.0)
+    wrong = depth.copy()
+    wrong[0, 0] = 25.0  # one error far above the others' 99th percentile
+    wrong[1:, :] += np.random.default_rng(3).uniform(0.0, 0.1, (H - 1, W))
+    save_depth_figure(tmp_path / "d.png", depth, wrong, np.ones((H, W), bool))
+    assert captured["d.png"][2].images[0].colorbar.extend == "max"
+    save_depth_figure(tmp_path / "e.png", depth, depth + 0.5, np.ones((H, W), bool))
+    assert captured["e.png"][2].images[0].colorbar.extend == "neither"
