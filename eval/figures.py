@@ -268,7 +268,8 @@ def save_depth_figure(path: str | os.PathLike, gt_m, pred_m, event_mask, *, max_
     depth is below ``max_depth_m`` (the pixels of the depth error at that threshold, whose mean the
     panel's title gives; grey elsewhere, :data:`NOT_EVALUATED`).
 
-    ``gt_m``, ``pred_m``: (H, W) metres (NaN / inf in GT: no GT; inf in the prediction: at infinity);
+    ``gt_m``, ``pred_m``: (H, W) metres (NaN / inf in GT: no GT; inf in the prediction: at infinity, drawn in
+    the colour beyond the scale's top, white);
     ``event_mask``: (H, W) bool or event counts.
     """
     plt = _pyplot()
@@ -289,9 +290,12 @@ def save_depth_figure(path: str | os.PathLike, gt_m, pred_m, event_mask, *, max_
     cmap = plt.get_cmap("viridis_r").with_extremes(bad="black", over="white")
     shown = gt[ev & has_gt]
     top = min(float(max_depth_m), float(np.percentile(shown, 99))) if shown.size else float(max_depth_m)
+    top = top if top > 0 else 1.0
+    # a prediction at infinity is beyond the scale (the "over" colour): imshow would mask inf as no value
+    far = np.where(ev & (pred == np.inf), 2.0 * top, np.where(ev, pred, np.nan))
     for ax, img, label in ((axes[0], np.where(ev & has_gt, gt, np.nan), "GT depth [m] (pixels with events)"),
-                           (axes[1], np.where(ev, pred, np.nan), "predicted depth [m]")):
-        im = ax.imshow(img, cmap=cmap, vmin=0, vmax=top if top > 0 else 1.0, interpolation="nearest")
+                           (axes[1], far, "predicted depth [m]")):
+        im = ax.imshow(img, cmap=cmap, vmin=0, vmax=top, interpolation="nearest")
         ax.set_title(label, fontsize=8)
         fig.colorbar(im, ax=ax, fraction=0.046, pad=0.02, extend="max")
     vals = err[np.isfinite(err)]

@@ -432,3 +432,29 @@ def test_error_colour_bars_show_that_larger_errors_are_clipped(tmp_path, monkeyp
     assert captured["d.png"][2].images[0].colorbar.extend == "max"
     save_depth_figure(tmp_path / "e.png", depth, depth + 0.5, np.ones((H, W), bool))
     assert captured["e.png"][2].images[0].colorbar.extend == "neither"
+
+
+def test_depth_at_infinity_is_drawn_beyond_the_scale(tmp_path, monkeypatch):
+    """A predicted depth of inf (at infinity) is the farthest depth there is: drawn in the colour beyond the
+    scale's top (white, as depths past it), not in the "no value" black of pixels without events."""
+    import eval.figures as figmod
+
+    captured = {}
+    real = figmod.save_figure_png
+
+    def spy(fig, path, dpi=110):
+        captured["axes"] = fig.axes
+        return real(fig, path, dpi)
+
+    monkeypatch.setattr(figmod, "save_figure_png", spy)
+    gt = np.full((H, W), 10.0)
+    pred = gt.copy()
+    pred[0, 0] = np.inf
+    pred[0, 1] = 100.0  # beyond the scale
+    events = np.ones((H, W), bool)
+    events[-1, -1] = False  # no events: no value
+    save_depth_figure(tmp_path / "d.png", gt, pred, events, max_depth_m=30.0)
+    rgba = _rgba(captured["axes"][1].images[0])
+    np.testing.assert_allclose(rgba[0, 0], rgba[0, 1])  # (black before, as the pixel without events)
+    np.testing.assert_allclose(rgba[0, 0, :3], [1.0, 1.0, 1.0])
+    np.testing.assert_allclose(rgba[-1, -1, :3], [0.0, 0.0, 0.0])
