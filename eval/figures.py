@@ -117,24 +117,33 @@ def add_color_wheel_inset(ax, size: int = 64,
 
 
 def flow_panel(ax, flow_px, mask=None, max_flow: float | None = None, title: str | None = None,
-               wheel: bool = True) -> float:
-    """Show a flow (2, H, W) coloured by direction on ``ax`` (pixels outside ``mask`` black).
+               wheel: bool = True, no_value: str = "no flow") -> float:
+    """Show a flow (2, H, W) coloured by direction on ``ax`` (pixels outside ``mask`` black; pixels inside it
+    whose flow has no value, NaN / inf, grey: :data:`NOT_EVALUATED`, and the title says ``"grey: "`` +
+    ``no_value`` where there are some).
 
     Returns the ``max_flow`` used (the flow length at full saturation), so that panels can share it.
     """
+    from matplotlib.colors import to_rgb
+
     flow = _flow("flow_px", flow_px)
     m = _mask("mask", mask, flow.shape[1:])
     wheel = flag("wheel", wheel, FigureError)
+    finite = np.isfinite(flow).all(0)
     if max_flow is None:
-        shown = np.isfinite(flow).all(0) if m is None else (m & np.isfinite(flow).all(0))
+        shown = finite if m is None else (m & finite)
         mag = np.hypot(flow[0], flow[1])[shown]
         max_flow = float(np.percentile(mag, 99)) if mag.size else 0.0
         max_flow = max_flow if max_flow > 0 else 1.0
-    ax.imshow(flow_to_rgb(flow, mask=m, max_flow=max_flow), interpolation="nearest")
+    rgb = flow_to_rgb(flow, mask=m, max_flow=max_flow)
+    # (flow_to_rgb draws them as the pixels outside the mask: a hole in a prediction looked like no events)
+    holes = ~finite if m is None else (m & ~finite)
+    rgb[holes] = np.rint(255.0 * np.asarray(to_rgb(NOT_EVALUATED))).astype(np.uint8)
+    ax.imshow(rgb, interpolation="nearest")
     ax.set_xticks([])
     ax.set_yticks([])
     if title:
-        ax.set_title(title, fontsize=8)
+        ax.set_title(title + (f" (grey: {no_value})" if holes.any() else ""), fontsize=8)
     if wheel:
         add_color_wheel_inset(ax)
     return max_flow
@@ -148,7 +157,10 @@ def save_flow_figure(path: str | os.PathLike, flow_px, mask=None, title: str | N
     h, w = flow.shape[1:]
     fig, ax = plt.subplots(1, 1, figsize=(5.0, 5.0 * h / w + 0.5))
     used = flow_panel(ax, flow, mask, max_flow, None)
-    ax.set_title((title + "\n" if title else "") + f"full saturation at {used:.3g} px", fontsize=8)
+    m = _mask("mask", mask, (h, w))
+    holes = ~np.isfinite(flow).all(0) & (True if m is None else m)
+    ax.set_title((title + "\n" if title else "") + f"full saturation at {used:.3g} px"
+                 + (" (grey: no flow)" if holes.any() else ""), fontsize=8)
     fig.tight_layout()
     return save_figure_png(fig, path)
 

@@ -458,3 +458,41 @@ def test_depth_at_infinity_is_drawn_beyond_the_scale(tmp_path, monkeypatch):
     np.testing.assert_allclose(rgba[0, 0], rgba[0, 1])  # (black before, as the pixel without events)
     np.testing.assert_allclose(rgba[0, 0, :3], [1.0, 1.0, 1.0])
     np.testing.assert_allclose(rgba[-1, -1, :3], [0.0, 0.0, 0.0])
+
+
+def test_a_flow_without_value_on_shown_pixels_is_grey_not_black(tmp_path, monkeypatch):
+    """A prediction with holes (NaN) at pixels with events: those pixels are drawn grey, told apart from the
+    black pixels without events, and the title says what grey means; finite flow is drawn as before."""
+    import eval.figures as figmod
+
+    gt, pred, count = flows()
+    count[:, :4] = 1  # events there
+    count[:, 4:8] = 0  # none there
+    pred[:, :, :8] = np.nan  # no value in both
+    fig, ax = plt.subplots()
+    flow_panel(ax, pred, count > 0, max_flow=3.0, title="predicted flow")
+    rgb = np.asarray(ax.images[0].get_array())
+    grey = np.rint(255 * np.asarray(matplotlib.colors.to_rgb(figmod.NOT_EVALUATED)))
+    assert np.all(rgb[:, :4] == grey)  # (black before)
+    assert np.all(rgb[:, 4:8] == 0)
+    finite = count > 0
+    finite[:, :8] = False
+    np.testing.assert_array_equal(rgb[finite], flow_to_rgb(pred, count > 0, max_flow=3.0)[finite])
+    assert ax.get_title() == "predicted flow (grey: no flow)"
+    flow_panel(ax, gt, count > 0, max_flow=3.0, title="GT")
+    assert ax.get_title() == "GT"  # (no note without such pixels)
+    plt.close(fig)
+    captured = {}
+    real = figmod.save_figure_png
+
+    def spy(fig, path, dpi=110):
+        captured["title"] = fig.axes[0].get_title()
+        return real(fig, path, dpi)
+
+    monkeypatch.setattr(figmod, "save_figure_png", spy)
+    save_flow_figure(tmp_path / "f.png", pred, count > 0, title="flow")
+    assert captured["title"].endswith("(grey: no flow)")
+    right = np.zeros((H, W), bool)
+    right[:, 8:] = True
+    save_flow_figure(tmp_path / "g.png", pred, right, title="flow")  # (its NaN pixels not shown)
+    assert "grey" not in captured["title"]
