@@ -2,7 +2,8 @@
 
 * :func:`save_window_figure`: one evaluated window: the event-count image, GT and predicted flow
   coloured by direction on the pixels with events (Middlebury colour wheel, :func:`eval.colors.flow_to_rgb`,
-  with a colour-wheel inset; both panels share one saturation scale), the endpoint-error map on the
+  with a colour-wheel inset; both panels share one saturation scale; grey where they hold no flow, zero GT
+  being MVSEC's "no GT"), the endpoint-error map on the
   evaluated pixels (grey elsewhere, :data:`NOT_EVALUATED`), and, when the events are given, the image of
   warped events before (zero flow) and after (predicted flow) motion compensation (paper eq. 4 with
   ``t_ref = t0``; images from :func:`eval.figures_solve.warped_event_image`).
@@ -253,10 +254,8 @@ def save_window_figure(path: str | os.PathLike, gt_px, pred_px, event_count, eva
     axes[0].set_title(f"events ({int(count.sum())})", fontsize=8)
     axes[0].set_xticks([])
     axes[0].set_yticks([])
-    gt_mag = np.hypot(gt[0], gt[1])[has_events & np.isfinite(gt).all(0)]
-    shared = float(np.percentile(gt_mag, 99)) if gt_mag.size else 0.0
-    shared = shared if shared > 0 else None
-    shared = flow_panel(axes[1], gt, has_events, shared, "GT flow (pixels with events)")
+    shared = flow_panel(axes[1], _without_no_gt(gt), has_events, None, "GT flow (pixels with events)",
+                        no_value="no GT")  # (its scale: the 99th percentile of the GT shown)
     flow_panel(axes[2], pred, has_events, shared, "predicted flow", wheel=False)
     _error_panel(plt, fig, axes[3], gt, pred, em, max_ee_px)
     if warp:
@@ -271,6 +270,17 @@ def save_window_figure(path: str | os.PathLike, gt_px, pred_px, event_count, eva
             ax.set_xticks([])
             ax.set_yticks([])
     return _save_titled(fig, path, title)
+
+
+def _without_no_gt(gt: np.ndarray, valid=None) -> np.ndarray:
+    """``gt`` with NaN where it holds no GT: MVSEC's zero flow (and the propagated GT's, the protocols' invalid
+    GT), non-finite values, and where given outside ``valid``. Drawn as zero flow it would be white, the
+    colour of a still scene."""
+    with np.errstate(invalid="ignore"):
+        keep = np.hypot(gt[0], gt[1]) > 0
+    if valid is not None:
+        keep &= valid
+    return np.where(keep, gt, np.nan)
 
 
 def save_depth_figure(path: str | os.PathLike, gt_m, pred_m, event_mask, *, max_depth_m: float = 30.0,

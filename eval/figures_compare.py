@@ -3,8 +3,8 @@
 :func:`save_comparison_figure` draws, for one frame window of a sequence: the event-count image, the GT
 displacement (EV-FlowNet's propagation, :func:`eval.flow_gt.propagate_flow_gt`) and each result file's
 flow over the window (``flow_px_per_s`` times the window's duration), coloured by direction on the
-pixels with events (all flow panels share the GT's saturation scale), with each method's AEE on those
-pixels in its title (a quick look; the tables come from ``cmax evaluate``).
+pixels with events (all flow panels share the GT's saturation scale; grey: no GT, or no flow), with each
+method's AEE on those pixels in its title (a quick look; the tables come from ``cmax evaluate``).
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import numpy as np
 
 from cmax.mvsec import MvsecData
 from cmax.result_file import read_result, read_window_flow
-from eval.figures import FigureError, _pyplot, flow_panel, save_figure_png
+from eval.figures import FigureError, _pyplot, _without_no_gt, flow_panel, save_figure_png
 from eval.flow_gt import propagate_flow_gt
 from eval.mvsec_gt import MvsecGT
 
@@ -78,7 +78,7 @@ def save_comparison_figure(path: str | os.PathLike, data_path, gt_path, results:
     axes[0].set_title(f"events ({len(events)})", fontsize=8)
     axes[0].set_xticks([])
     axes[0].set_yticks([])
-    scale = flow_panel(axes[1], gt, has, title="ground truth")
+    scale = flow_panel(axes[1], _without_no_gt(gt, valid), has, title="ground truth", no_value="no GT")
     for ax, (method, p) in zip(axes[2:], results.items(), strict=True):
         flow = read_window_flow(p, k).astype(np.float64) * (t1 - t0)
         aee = float(np.hypot(*(flow - gt))[scored].mean()) if scored.any() else float("nan")

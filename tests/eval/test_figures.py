@@ -496,3 +496,28 @@ def test_a_flow_without_value_on_shown_pixels_is_grey_not_black(tmp_path, monkey
     right[:, 8:] = True
     save_flow_figure(tmp_path / "g.png", pred, right, title="flow")  # (its NaN pixels not shown)
     assert "grey" not in captured["title"]
+
+
+def test_window_figure_draws_pixels_without_gt_grey_not_as_zero_flow(tmp_path, monkeypatch):
+    """MVSEC's zero GT flow is "no GT" (the protocols do not score it): at pixels with events the GT panel
+    draws it grey and says so, not white, the colour of a still scene."""
+    import eval.figures as figmod
+
+    captured = {}
+    real = figmod.save_figure_png
+
+    def spy(fig, path, dpi=110):
+        captured["axes"] = fig.axes
+        return real(fig, path, dpi)
+
+    monkeypatch.setattr(figmod, "save_figure_png", spy)
+    gt, pred, _ = flows()
+    gt[:, H // 2:] = 0.0  # no GT on the bottom half (the car hood of the outdoor sequences)
+    count = np.ones((H, W))
+    save_window_figure(tmp_path / "w.png", gt, pred, count)
+    rgb = np.asarray(captured["axes"][1].images[0].get_array())
+    grey = np.rint(255 * np.asarray(matplotlib.colors.to_rgb(figmod.NOT_EVALUATED)))
+    assert np.all(rgb[H // 2:] == grey)  # (white, 255, before)
+    scale = float(np.hypot(2.0, -1.0))  # the 99th percentile of the GT there is
+    np.testing.assert_array_equal(rgb[: H // 2], flow_to_rgb(gt, max_flow=scale)[: H // 2])
+    assert captured["axes"][1].get_title() == "GT flow (pixels with events) (grey: no GT)"
