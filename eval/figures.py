@@ -166,6 +166,14 @@ def save_flow_figure(path: str | os.PathLike, flow_px, mask=None, title: str | N
     return save_figure_png(fig, path)
 
 
+def _saturation_note(axes, max_flow: float) -> None:
+    """Add the flow length of full saturation (the colour wheel's rim) to the titles of flow panels drawn on one
+    scale: without it the colours of two figures (or of a figure and the reader's idea of the motion) could not
+    be compared."""
+    for ax in axes:
+        ax.set_title(f"{ax.get_title()}\nfull saturation at {max_flow:.3g} px", fontsize=8)
+
+
 def _error_panel(plt, fig, ax, gt, pred, mask, max_ee_px: float | None, label: str = "AEE") -> None:
     """The endpoint error of ``pred`` against ``gt`` on ``mask`` (grey elsewhere, :data:`NOT_EVALUATED`), its
     mean in the title; the colour scale tops at ``max_ee_px`` (default the 99th percentile), its colour bar
@@ -211,6 +219,7 @@ def save_flow_error_figure(path: str | os.PathLike, gt_px, pred_px, valid, *, ti
     shared = flow_panel(axes[0], gt, ok, shared if shared > 0 else None,
                         f"GT flow ({100 * ok.mean():.1f} % of the pixels valid)")
     flow_panel(axes[1], pred, None, shared, "predicted flow", wheel=False)
+    _saturation_note(axes[:2], shared)
     _error_panel(plt, fig, axes[2], gt, pred, ok, max_ee_px, "EPE")
     return _save_titled(fig, path, title)
 
@@ -257,6 +266,7 @@ def save_window_figure(path: str | os.PathLike, gt_px, pred_px, event_count, eva
     shared = flow_panel(axes[1], _without_no_gt(gt), has_events, None, "GT flow (pixels with events)",
                         no_value="no GT")  # (its scale: the 99th percentile of the GT shown)
     flow_panel(axes[2], pred, has_events, shared, "predicted flow", wheel=False)
+    _saturation_note(axes[1:3], shared)
     _error_panel(plt, fig, axes[3], gt, pred, em, max_ee_px)
     if warp:
         before = warped_event_image(events, None, float(t_ref_s), shape)

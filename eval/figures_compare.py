@@ -17,7 +17,7 @@ import numpy as np
 
 from cmax.mvsec import MvsecData
 from cmax.result_file import read_result, read_window_flow
-from eval.figures import FigureError, _pyplot, _without_no_gt, flow_panel, save_figure_png
+from eval.figures import FigureError, _pyplot, _saturation_note, _without_no_gt, flow_panel, save_figure_png
 from eval.flow_gt import propagate_flow_gt
 from eval.mvsec_gt import MvsecGT
 
@@ -83,6 +83,7 @@ def save_comparison_figure(path: str | os.PathLike, data_path, gt_path, results:
         flow = read_window_flow(p, k).astype(np.float64) * (t1 - t0)
         aee = float(np.hypot(*(flow - gt))[scored].mean()) if scored.any() else float("nan")
         flow_panel(ax, flow, has, max_flow=scale, title=f"{method}\nAEE {aee:.2f} px here", wheel=False)
+    _saturation_note(axes[1:], scale)
     fig.suptitle(title or f"window {k}: {t0:.3f}-{t1:.3f} s", fontsize=9)
     fig.tight_layout()
     return save_figure_png(fig, path)

@@ -520,4 +520,30 @@ def test_window_figure_draws_pixels_without_gt_grey_not_as_zero_flow(tmp_path, m
     assert np.all(rgb[H // 2:] == grey)  # (white, 255, before)
     scale = float(np.hypot(2.0, -1.0))  # the 99th percentile of the GT there is
     np.testing.assert_array_equal(rgb[: H // 2], flow_to_rgb(gt, max_flow=scale)[: H // 2])
-    assert captured["axes"][1].get_title() == "GT flow (pixels with events) (grey: no GT)"
+    assert captured["axes"][1].get_title().startswith("GT flow (pixels with events) (grey: no GT)\n")
+
+
+def test_flow_panels_of_one_scale_name_their_full_saturation(tmp_path, monkeypatch):
+    """The window and DSEC figures colour GT and prediction on one scale: both panel titles give the flow length
+    at full saturation (the colour wheel's rim), so that the colours can be read as pixels."""
+    import eval.figures as figmod
+    from eval.figures import save_flow_error_figure
+
+    captured = {}
+    real = figmod.save_figure_png
+
+    def spy(fig, path, dpi=110):
+        captured[Path(path).name] = [ax.get_title() for ax in fig.axes]
+        return real(fig, path, dpi)
+
+    monkeypatch.setattr(figmod, "save_figure_png", spy)
+    gt, pred, count = flows()
+    gt[0, :, :3] = 9.0  # a longer part: the scale is the 99th percentile of the GT shown
+    has = count > 0
+    expect = float(np.percentile(np.hypot(gt[0], gt[1])[has], 99))
+    save_window_figure(tmp_path / "w.png", gt, pred, count)
+    for title in captured["w.png"][1:3]:
+        assert title.endswith(f"\nfull saturation at {expect:.3g} px")
+    save_flow_error_figure(tmp_path / "e.png", gt, pred, has)
+    for title in captured["e.png"][:2]:
+        assert title.endswith(f"\nfull saturation at {expect:.3g} px")
