@@ -410,6 +410,13 @@ def _series(name: str, a, n: int, allow_nan: bool = False) -> np.ndarray:
     return s
 
 
+def _legend_above(ax, handles) -> None:
+    """The legend of an axes and its twin, above the axes: ``loc="best"`` only avoids the lines of the axes
+    it is drawn on, so it covered the twin's curves (and points at the top of the range)."""
+    ax.legend(handles, [h.get_label() for h in handles], fontsize=7, loc="lower left", bbox_to_anchor=(0.0, 1.0),
+              ncol=2, frameon=False, borderaxespad=0.2)
+
+
 def save_egomotion_errors_figure(path: str | os.PathLike, t_s, arpe_deg, arre_rad, gt_translation_m,
                                  gt_rotation_rad, title: str | None = None) -> Path:
     """PNG of each window's egomotion errors over the sequence, above the GT motion they were measured on.
@@ -448,7 +455,7 @@ def save_egomotion_errors_figure(path: str | os.PathLike, t_s, arpe_deg, arre_ra
     ax_r.set_ylabel("rotation error [deg]", color="tab:blue", fontsize=8)
     ax_r.set_ylim(bottom=0.0)
     handles = ax_e.get_legend_handles_labels()[0] + ax_r.get_legend_handles_labels()[0]
-    ax_e.legend(handles, [h.get_label() for h in handles], fontsize=7, loc="best")
+    _legend_above(ax_e, handles)
     ax_e.grid(alpha=0.3)
     ax_m.plot(t, step_cm, "o-", color="k", ms=3, lw=1.0, label="GT translation per window [cm]")
     ax_m.set_ylabel("GT translation [cm]", fontsize=8)
@@ -458,7 +465,7 @@ def save_egomotion_errors_figure(path: str | os.PathLike, t_s, arpe_deg, arre_ra
     ax_g.set_ylabel("GT rotation [deg]", fontsize=8)
     ax_g.set_ylim(bottom=0.0)
     handles = ax_m.get_legend_handles_labels()[0] + ax_g.get_legend_handles_labels()[0]
-    ax_m.legend(handles, [h.get_label() for h in handles], fontsize=7, loc="best")
+    _legend_above(ax_m, handles)
     ax_m.set_xlabel("time [s]")
     ax_m.grid(alpha=0.3)
     return _save_titled(fig, path, (title + ": " if title else "") + "egomotion errors per window")

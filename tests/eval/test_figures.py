@@ -547,3 +547,30 @@ def test_flow_panels_of_one_scale_name_their_full_saturation(tmp_path, monkeypat
     save_flow_error_figure(tmp_path / "e.png", gt, pred, has)
     for title in captured["e.png"][:2]:
         assert title.endswith(f"\nfull saturation at {expect:.3g} px")
+
+
+def test_egomotion_errors_legends_cover_no_curve(tmp_path, monkeypatch):
+    """Each panel's legend names its own and its twin's curves; ``loc="best"`` avoided only its own axes' lines
+    and was drawn over the twin's (here a constant rotation error at the top of its range): the legends sit
+    above the panels, clear of every curve."""
+    import eval.figures as figmod
+
+    boxes = {}
+    real = figmod.save_figure_png
+
+    def spy(fig, path, dpi=110):
+        fig.canvas.draw()
+        for ax in fig.axes:
+            if ax.get_legend() is not None:
+                boxes[ax.get_ylabel()] = (ax.get_legend().get_window_extent(), ax.get_window_extent(),
+                                          len(ax.get_legend().get_texts()))
+        return real(fig, path, dpi)
+
+    monkeypatch.setattr(figmod, "save_figure_png", spy)
+    t = 0.03125 * np.arange(20)
+    save_egomotion_errors_figure(tmp_path / "e.png", t, np.linspace(0.0, 10.0, 20), np.full(20, 0.005),
+                                 np.full(20, 1.0), np.linspace(0.001, 0.004, 20), title="toy")
+    assert sorted(boxes) == ["GT translation [cm]", "translation direction error [deg]"]
+    for legend, axes, entries in boxes.values():
+        assert entries == 2  # (the axes' curve and its twin's)
+        assert legend.y0 >= axes.y1 - 1.0  # above the panel (inside it, at the top left, before)
