@@ -86,7 +86,8 @@ def timestamp_images(x, y, tau, pol, u, v, tau_ref: float, height: int, width: i
     """(S1, T), each (2, H, W), paper eq. 5.
 
     S1_p(q) = sum_i [pol_i = p] w_i(q);  T_p(q) = sum_i [pol_i = p] w_i(q) tau_i / (S1_p(q) + eps), w_i(q)
-    being the bilinear weight on pixel q of the warped event x'_i = x_i + (tau_ref - tau_i) u_i (eq. 4).
+    being the bilinear weight on pixel q of the warped event x'_i = x_i + (tau_ref - tau_i) u_i (eq. 4);
+    T = 0 in cells without weight.
     """
     xw, yw = _warp(x, y, tau, u, v, tau_ref)
     s1 = np.zeros((2, height, width))
@@ -95,7 +96,9 @@ def timestamp_images(x, y, tau, pol, u, v, tau_ref: float, height: int, width: i
         w = _pixel_weights(xw[i], yw[i], height, width)
         s1[int(pol[i])] += w
         st[int(pol[i])] += w * float(tau[i])
-    return s1, st / (s1 + eps)
+    # (cells without weight hold T = 0: 0 / 0 where eps is 0)
+    tmap = np.divide(st, s1 + eps, out=np.zeros_like(st), where=s1 > 0)
+    return s1, tmap
 
 
 def timestamp_loss_per_ref(x, y, tau, pol, u, v, height: int, width: int, tau_refs=(0.0, 1.0),
