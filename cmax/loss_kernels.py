@@ -47,7 +47,7 @@ from numba import njit
 
 from . import _numba_setup  # noqa: F401  (threading layer before any kernel compiles)
 from ._arrays import real_array
-from .events import _sensor_size
+from .events import _number, _sensor_size
 from .events import _whole_size as _image_shape  # (an image size, or None: the caller's own error)
 
 __all__ = [
@@ -531,16 +531,22 @@ def splat_vjp(xw, yw, grad_image: np.ndarray, channel=None, weight=None):
 
 def timestamp_images(x, y, tau, pol, u, v, tau_ref: float, shape: tuple[int, int], eps: float = 1e-9):
     """(S1, T): per-polarity weight images and average-timestamp images, each (2, H, W) float64 (T is 0 in
-    cells without weight)."""
-    x = _f64(x, "x")
+    cells without weight). NaN or inf events, flows or ``tau_ref`` raise ValueError (as in
+    :func:`timestamp_loss`)."""
+    # (a NaN event, flow or reference time was dropped without a word: a warped position of NaN lands in no
+    # cell, so a NaN tau_ref gave two empty images)
+    x = _f64(x, "x", finite=True)
     n = x.shape[0]
     shape = _sensor_size(shape, "shape")  # (its own check took (True, 80) as a 1-row image)
     if shape is None:
         raise ValueError("shape must be (height, width), two positive integers, got None")
     if not (np.isfinite(eps) and eps >= 0):
         raise ValueError(f"eps must be a finite number >= 0 (the denominator offset of T), got {eps}")
-    return _ts_images_kernel(x, _f64(y, "y", n), _f64(tau, "tau", n), _channels(pol, n),
-                             _f64(u, "u", n), _f64(v, "v", n), float(tau_ref), int(shape[0]),
+    tau_ref = _number(tau_ref, "tau_ref")
+    if not np.isfinite(tau_ref):
+        raise ValueError(f"tau_ref must be a finite reference time, got {tau_ref}")
+    return _ts_images_kernel(x, _f64(y, "y", n, finite=True), _f64(tau, "tau", n, finite=True), _channels(pol, n),
+                             _f64(u, "u", n, finite=True), _f64(v, "v", n, finite=True), tau_ref, int(shape[0]),
                              int(shape[1]), float(eps))
 
 

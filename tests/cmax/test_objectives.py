@@ -219,6 +219,24 @@ def test_timestamp_images_bad_shape_and_eps():
     assert np.all(np.isfinite(t_img)) and np.all(t_img[s1 == 0] == 0) and (s1 == 0).any()
 
 
+@pytest.mark.parametrize("name", ["x", "y", "tau", "u", "v", "tau_ref"])
+def test_timestamp_images_refuse_nan_events_and_reference_time(name):
+    """A NaN event, flow or reference time was dropped without a word (its warped position lands in no cell; a
+    NaN tau_ref gave two empty images), where timestamp_loss and splat refuse it."""
+    from cmax.loss_kernels import timestamp_images
+    args = {"x": np.array([1.2, 2.5, 3.0]), "y": np.array([1.0, 2.2, 0.5]), "tau": np.array([0.1, 0.5, 0.9]),
+            "pol": np.array([0, 1, 0]), "u": np.array([0.5, -1.0, 0.2]), "v": np.zeros(3), "tau_ref": 0.5}
+    s1, _ = timestamp_images(**args, shape=(4, 5))
+    assert s1.sum() == pytest.approx(3.0)  # every event inside: all its weight lands
+    if name == "tau_ref":
+        args[name] = np.nan
+    else:
+        args[name] = args[name].copy()
+        args[name][1] = np.nan
+    with pytest.raises(ValueError, match=f"{name} (holds NaN/inf|must be a finite)"):
+        timestamp_images(**args, shape=(4, 5))
+
+
 _CALLS = {
     "iwe_variance_loss": lambda x, y, tau, u, v, p: iwe_variance_loss(x, y, tau, u, v, (H, W)),
     "iwe_gradient_magnitude_loss": lambda x, y, tau, u, v, p: iwe_gradient_magnitude_loss(x, y, tau, u, v, (H, W), p=p),
