@@ -28,7 +28,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 from numba import njit
 
-from ._arrays import real_f64
+from ._arrays import real_array, real_f64
 from .events import _number
 from .loss_kernels import _image_shape, splat, splat_vjp, warp
 
@@ -95,7 +95,9 @@ def _polarity_weight(p) -> np.ndarray | None:
 
 def _iwe_objective(measure: Callable[[np.ndarray], tuple[float, np.ndarray]], x, y, tau, u, v,
                    tau_ref: float, shape, p=None):
-    tau = np.asarray(tau, dtype=np.float64)
+    # (np.asarray(tau, dtype=np.float64) took a complex tau with only numpy's ComplexWarning and a bool one as 0 / 1,
+    # before warp, which refuses both, saw it; its check is warp's)
+    tau = real_array("tau", tau)
     weight = _polarity_weight(p)
     xw, yw = warp(x, y, tau, u, v, tau_ref)
     image = splat(xw, yw, shape, weight=weight)[0]

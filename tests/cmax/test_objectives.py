@@ -259,6 +259,18 @@ def test_flows_of_another_length_are_refused(name):
     call(x, y, tau, u, v, p)  # the right length still runs
 
 
+@pytest.mark.parametrize("name", sorted(_CALLS))
+def test_times_that_hold_no_real_numbers_are_refused(name):
+    """The IWE losses converted tau with np.asarray(tau, dtype=np.float64) before warp's check saw it: a complex tau
+    lost its imaginary part with only a ComplexWarning, a bool one was taken as times 0 / 1 (iwe and iwe_contrast,
+    through warp, refused both)."""
+    call = _CALLS[name]
+    x, y, tau, u, v, p = _window(3)
+    for bad, kind in ((tau + 0.5j, "complex128"), (tau > 0.5, "bool")):
+        with pytest.raises(ValueError, match=f"^tau must hold real numbers, got {kind} values"):
+            call(x, y, bad, u, v, p)
+
+
 def test_arrays_that_hold_no_real_numbers_are_named():
     """A bool polarity was read as 0 / 1 (the negative events dropped from the signed IWE, not weighted -1),
     complex images and points lost their imaginary parts with only a ComplexWarning."""
