@@ -25,7 +25,7 @@ def charbonnier_smoothness(flow: np.ndarray, eps: float = 1e-3,
     """``weight * L_smooth`` of a (C, H, W) field (C = 2 for flow) and its gradient, same shape.
 
     Any number of channels is accepted (each is smoothed on its own); ``eps`` is the Charbonnier
-    constant.
+    constant (0: rho = |a|, whose gradient is taken as 0 where neighbours are equal).
     """
     f = np.asarray(flow, dtype=np.float64)
     if f.ndim != 3:
@@ -38,7 +38,9 @@ def charbonnier_smoothness(flow: np.ndarray, eps: float = 1e-3,
         d = np.diff(f, axis=axis)
         r = np.sqrt(d * d + eps * eps)
         value += 2.0 * float(r.sum())
-        dr = 2.0 * d / r  # two ordered pairs per unordered pair
+        # two ordered pairs per unordered pair; with eps = 0 (rho = |a|) the gradient at a = 0 is 0, the limit of
+        # a / rho(a) at a = 0 as eps -> 0 (d / r was 0 / 0: a NaN gradient wherever two neighbours are equal)
+        dr = np.divide(2.0 * d, r, out=np.zeros_like(d), where=r > 0)
         lo = [slice(None)] * 3
         hi = [slice(None)] * 3
         lo[axis] = slice(None, -1)

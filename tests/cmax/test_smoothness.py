@@ -39,6 +39,22 @@ def test_constant_field_hand_computed():
     np.testing.assert_allclose(grad, [[[-2.0, 2.0]]])
 
 
+def test_eps_zero_gives_a_finite_gradient_where_neighbours_are_equal():
+    """With eps = 0 (rho = |a|) the gradient was d / r = 0 / 0, NaN, at every pair of equal neighbours (a constant
+    field, or a plateau of a solved one), and NaN spread into the solver's step; it is now 0 there (the limit of
+    the eps > 0 gradient), and unchanged elsewhere."""
+    f = np.zeros((1, 2, 3))
+    f[0, 0, 2] = 1.0  # one step; the rest of the field is flat
+    value, grad = charbonnier_smoothness(f, eps=0.0)
+    assert value == pytest.approx(4.0)  # two unordered pairs of |a| = 1, each counted twice
+    assert np.all(np.isfinite(grad))
+    np.testing.assert_allclose(grad, [[[0.0, -2.0, 4.0], [0.0, 0.0, -2.0]]])
+    # the eps -> 0 limit of the smooth gradient
+    np.testing.assert_allclose(grad, charbonnier_smoothness(f, eps=1e-12)[1], atol=1e-9)
+    value, grad = charbonnier_smoothness(np.full((2, 3, 3), 5.0), eps=0.0)
+    assert value == 0.0 and np.all(grad == 0.0)
+
+
 @pytest.mark.parametrize("seed", [0, 1])
 @pytest.mark.parametrize("eps", [1e-3, 0.3])
 def test_gradient_finite_differences(seed, eps):
