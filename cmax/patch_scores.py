@@ -130,8 +130,20 @@ def affine_patch_scores(x, y, tau, pol, base_u, base_v, dir_u, dir_v, coefs, sca
             or np.shape(base_v) != (n,)):
         raise ValueError(f"base_u, base_v must be (N,) and dir_u, dir_v (D, N) with N = {n}")
     c = np.ascontiguousarray
-    return _affine_scores_kernel(x, y, tau, pol, c(base_u, f64), c(base_v, f64), du, dv, c(np.ravel(coefs), f64),
-                                 float(scale), owner, int(num_patches), int(shape[0]), int(shape[1]), float(eps))
+    bu, bv, coefs = c(base_u, f64), c(base_v, f64), c(np.ravel(coefs), f64)
+    _finite_flows(base_u=bu, base_v=bv, dir_u=du, dir_v=dv, coefs=coefs, scale=scale)
+    return _affine_scores_kernel(x, y, tau, pol, bu, bv, du, dv, coefs, float(scale), owner, int(num_patches),
+                                 int(shape[0]), int(shape[1]), float(eps))
+
+
+def _finite_flows(**arrays) -> None:
+    """A ValueError naming the first of ``arrays`` (the candidate fields' flows) that holds NaN or inf: an event
+    warped by a NaN flow lands in no cell and adds nothing to its patch's score, so a NaN field scored as well
+    as one that pushes every event out of the canvas, and better than every real candidate."""
+    for name, a in arrays.items():
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"{name} must be finite (a NaN flow scores 0, the best score), got "
+                             f"{int(np.size(a) - np.count_nonzero(np.isfinite(a)))} NaN/inf entries")
 
 
 def _events(x, y, tau, pol, owner, num_patches: int, shape) -> tuple:
@@ -173,6 +185,7 @@ def patch_scores(x, y, tau, pol, u, v, owner, num_patches: int, shape: tuple[int
     v = np.ascontiguousarray(np.atleast_2d(v), dtype=np.float64)
     if u.ndim != 2 or u.shape != v.shape or u.shape[1] != x.shape[0]:
         raise ValueError(f"u and v must both be (K, N) with N = {x.shape[0]}, got {u.shape}, {v.shape}")
+    _finite_flows(u=u, v=v)
     return _scores_kernel(x, y, tau, pol, u, v, owner, int(num_patches), int(shape[0]), int(shape[1]), float(eps))
 
 
@@ -184,5 +197,6 @@ def constant_patch_scores(x, y, tau, pol, flows, owner, num_patches: int, shape:
     f = np.ascontiguousarray(np.atleast_2d(flows), dtype=np.float64)
     if f.ndim != 2 or f.shape[1] != 2:
         raise ValueError(f"flows must be (K, 2), got {f.shape}")
+    _finite_flows(flows=f)
     return _constant_scores_kernel(x, y, tau, pol, f, owner, int(num_patches), int(shape[0]), int(shape[1]),
                                    float(eps))
