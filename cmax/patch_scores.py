@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from .loss_kernels import _cell, _corner, _splat_pass
+from .loss_kernels import _cell, _corner, _image_shape, _splat_pass
 
 __all__ = ["affine_patch_scores", "constant_patch_scores", "patch_scores"]
 
@@ -122,7 +122,7 @@ def affine_patch_scores(x, y, tau, pol, base_u, base_v, dir_u, dir_v, coefs, sca
     family (a plane sweep: a rotation plus a translation direction times an inverse depth) without
     building (D * K, N) flow arrays."""
     f64 = np.float64
-    x, y, tau, pol, owner = _events(x, y, tau, pol, owner, num_patches, shape)
+    x, y, tau, pol, owner = _events(x, y, tau, pol, owner, num_patches, shape, eps)
     du = np.ascontiguousarray(np.atleast_2d(dir_u), dtype=f64)
     dv = np.ascontiguousarray(np.atleast_2d(dir_v), dtype=f64)
     n = x.shape[0]
@@ -146,19 +146,27 @@ def _finite_flows(**arrays) -> None:
                              f"{int(np.size(a) - np.count_nonzero(np.isfinite(a)))} NaN/inf entries")
 
 
-def _events(x, y, tau, pol, owner, num_patches: int, shape) -> tuple:
+def _events(x, y, tau, pol, owner, num_patches: int, shape, eps) -> tuple:
     """``x, y, tau`` float64, ``pol`` and ``owner`` int64 contiguous (N,) arrays, checked as the kernels need
     them: one length, finite coordinates and times, channels 0/1, owners in [0, num_patches), a positive
-    canvas (the kernels index their buffers with them unchecked)."""
+    canvas of whole numbers (the kernels index their buffers with them unchecked), and ``eps`` finite >= 0."""
     c = np.ascontiguousarray
     x, y, tau = c(x, np.float64), c(y, np.float64), c(tau, np.float64)
-    pol, owner = c(pol, np.int64), c(owner, np.int64)
+    raw_pol = np.asarray(pol)
+    pol, owner = c(raw_pol, np.int64), c(owner, np.int64)
     n = x.shape[0] if x.ndim == 1 else -1
     if not all(a.ndim == 1 and a.shape[0] == n for a in (x, y, tau, pol, owner)):
         raise ValueError("x, y, tau, pol, owner must be 1-D arrays of one length, got "
                          + ", ".join(str(a.shape) for a in (x, y, tau, pol, owner)))
-    if int(shape[0]) < 1 or int(shape[1]) < 1 or int(num_patches) < 1:
-        raise ValueError(f"shape and num_patches must be positive, got {tuple(shape)}, {num_patches}")
+    # (int() truncated a canvas of 7.9 rows to 7 and a pol of 0.5 to channel 0; a negative eps made S1 + eps 0, a NaN
+    # one every score NaN)
+    if _image_shape(shape) is None or int(num_patches) < 1:
+        raise ValueError(f"shape must be two positive whole numbers (height, width) and num_patches positive, got "
+                         f"{shape!r}, {num_patches}")
+    if not (np.isfinite(eps) and eps >= 0):
+        raise ValueError(f"eps must be a finite number >= 0 (the denominator offset of T), got {eps}")
+    if raw_pol.dtype.kind == "f" and not np.array_equal(raw_pol, pol):
+        raise ValueError("pol must hold channel indices 0 or 1, got fractional or NaN values")
     if n:
         if not (np.isfinite(x).all() and np.isfinite(y).all() and np.isfinite(tau).all()):
             raise ValueError("x, y, tau must be finite")
@@ -180,7 +188,7 @@ def patch_scores(x, y, tau, pol, u, v, owner, num_patches: int, shape: tuple[int
         owner: (N,) patch index of each event. shape: (height, width) of the canvas.
         eps: the denominator offset of T.
     """
-    x, y, tau, pol, owner = _events(x, y, tau, pol, owner, num_patches, shape)
+    x, y, tau, pol, owner = _events(x, y, tau, pol, owner, num_patches, shape, eps)
     u = np.ascontiguousarray(np.atleast_2d(u), dtype=np.float64)
     v = np.ascontiguousarray(np.atleast_2d(v), dtype=np.float64)
     if u.ndim != 2 or u.shape != v.shape or u.shape[1] != x.shape[0]:
@@ -193,7 +201,7 @@ def constant_patch_scores(x, y, tau, pol, flows, owner, num_patches: int, shape:
                           eps: float) -> np.ndarray:
     """Scores (K, num_patches) of K constant fields ``flows`` (K, 2) (every event takes flow k; canvas
     pixels per window): :func:`patch_scores` of those fields without building (K, N) flow arrays."""
-    x, y, tau, pol, owner = _events(x, y, tau, pol, owner, num_patches, shape)
+    x, y, tau, pol, owner = _events(x, y, tau, pol, owner, num_patches, shape, eps)
     f = np.ascontiguousarray(np.atleast_2d(flows), dtype=np.float64)
     if f.ndim != 2 or f.shape[1] != 2:
         raise ValueError(f"flows must be (K, 2), got {f.shape}")

@@ -50,3 +50,30 @@ def test_a_nan_field_is_refused_not_scored_best():
             call(bad)
     with pytest.raises(ValueError, match="^scale must be finite"):
         affine_patch_scores(x, y, tau, pol, u[0], v[0], dirs, dirs, [0.0, 1.0], np.inf, owner, 3, SHAPE, 0.05)
+
+
+def test_what_int_would_have_truncated_and_a_bad_eps_are_refused():
+    """int() truncated a canvas of 19.9 rows to 19 (and its events in the last row were scored against a canvas
+    they lie outside) and a pol of 0.5 to channel 0; a negative eps could make S1 + eps 0, a NaN one every score
+    NaN."""
+    x, y, tau, pol, owner = _events()
+    n = x.shape[0]
+    u = v = np.zeros((1, n))
+    flows = np.zeros((1, 2))
+    calls = {"patch": lambda *a: patch_scores(*a[:4], u, v, owner, 3, a[4], a[5]),
+             "constant": lambda *a: constant_patch_scores(*a[:4], flows, owner, 3, a[4], a[5]),
+             "affine": lambda *a: affine_patch_scores(*a[:4], u[0], v[0], u, v, [0.0], 1.0, owner, 3, a[4], a[5])}
+    for call in calls.values():
+        ok = call(x, y, tau, pol, SHAPE, 0.05)
+        np.testing.assert_array_equal(call(x, y, tau, pol.astype(float), (20.0, np.int64(30)), 0.05), ok)
+        np.testing.assert_array_equal(call(x, y, tau, pol, SHAPE, 0.0) >= 0, True)
+        for shape in ((19.9, 30), (20, 30, 3), (0, 30), (20,)):
+            with pytest.raises(ValueError, match="shape must be two positive whole numbers"):
+                call(x, y, tau, pol, shape, 0.05)
+        for eps in (-0.05, np.nan, np.inf):
+            with pytest.raises(ValueError, match="eps must be a finite number >= 0"):
+                call(x, y, tau, pol, SHAPE, eps)
+        half = pol.astype(float)
+        half[3] = 0.5
+        with pytest.raises(ValueError, match="pol must hold channel indices 0 or 1, got fractional"):
+            call(x, y, tau, half, SHAPE, 0.05)
