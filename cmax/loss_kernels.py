@@ -86,6 +86,13 @@ def _cell(xw, yw):
     return int(x0), int(y0), xw - x0, yw - y0
 
 
+# The straight-line splat's smallest fraction: below it a corner's weight (a product of two fractions, each of the
+# other at least 2**-53) could underflow to 0, which the branch-free touched list would count as a touched cell
+# (and list again for the next event there). 2**-500 leaves every product >= 2**-1053, above 0 (the smallest
+# float64 is 2**-1074); smaller positive fractions, within 1e-150 px of a pixel, take the bounds-checked loop.
+_MIN_FRACTION = 2.0 ** -500
+
+
 @njit(cache=True, error_model="numpy")
 def _splat_pass(x, y, tau, pol, u, v, tr, height, width, s1, st, touched, qs, fxs, fys):
     """Warp every event to ``tr`` (paper eq. 4) and splat weights and weighted timestamps into
@@ -120,9 +127,9 @@ def _splat_pass(x, y, tau, pol, u, v, tr, height, width, s1, st, touched, qs, fx
         fy = fys[i]
         ti = tau[i]
         q = qs[i]
-        if q >= 0 and fx > 0.0 and fy > 0.0 and nt + 4 <= cap:
-            # all four corners inside, all four weights > 0 (1 - f > 0 since f < 1), and four
-            # free slots in ``touched`` for the branch-free writes below
+        if q >= 0 and fx >= _MIN_FRACTION and fy >= _MIN_FRACTION and nt + 4 <= cap:
+            # all four corners inside, all four weights > 0 (1 - f >= 2**-53 since f < 1, and no product
+            # underflows: see _MIN_FRACTION), and four free slots in ``touched`` for the branch-free writes below
             q2 = q + width
             gx = 1.0 - fx
             gy = 1.0 - fy

@@ -551,3 +551,30 @@ def test_zero_flow_is_the_call_at_zero_flow_bit_for_bit(normalize, refs):
     assert not b._s1.any() and not b._st.any()  # the workspace is left zeroed
     moved = b(x, y, tau, pol, zero + 0.7, zero - 0.2, grad=False)
     assert moved == a(x, y, tau, pol, zero + 0.7, zero - 0.2, grad=False)
+
+
+@pytest.mark.parametrize("normalize", ["none", "touched", "soft"])
+@pytest.mark.parametrize("eps", [0.0, 1e-9])
+def test_a_corner_weight_that_underflows_is_no_touched_cell(normalize, eps):
+    """Two events 1e-200 px from pixel (0, 0): their far corner's weight fx fy underflows to 0, which the
+    straight-line splat's touched list counted as a touched cell, and listed again for the second event: the
+    touched count was 9, not 7, and with eps = 0 that cell's T was 0 / 0, a NaN loss (and NaN patch scores).
+    The loss must agree with the S1 and T of timestamp_images (the bounds-checked loop, which skips zero
+    weights)."""
+    from cmax.patch_scores import patch_scores
+    x = np.array([1e-200, 1e-200, 3.3, 2.0])
+    y = np.array([1e-200, 1e-200, 2.2, 4.0])
+    tau = np.array([0.2, 0.4, 0.5, 0.7])
+    pol = np.array([0, 0, 0, 1])
+    zero = np.zeros(4)
+    loss = TimestampLoss((H, W), (0.0, 1.0), eps, normalize)
+    value = loss(x, y, tau, pol, zero, zero, grad=False)
+    s1, t_img = timestamp_images(x, y, tau, pol, zero, zero, 0.0, (H, W), eps)
+    cells = int((s1 > 0).sum())
+    assert cells == 8 and list(loss.last_counts) == [cells, cells]
+    weights = s1[s1 > 0]
+    z = {"none": 1.0, "touched": cells, "soft": (weights / (weights + eps)).sum()}[normalize]
+    assert np.isfinite(value) and value == pytest.approx(2 * (t_img ** 2).sum() / z, rel=1e-12)
+    scores = patch_scores(x, y, tau, pol, zero[None], zero[None], np.zeros(4, np.int64), 1, (H, W), eps)
+    assert scores[0, 0] == pytest.approx((timestamp_images(x, y, tau, pol, zero, zero, 0.5, (H, W), eps)[1] ** 2)
+                                         .sum(), rel=1e-12)
