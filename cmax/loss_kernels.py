@@ -501,7 +501,10 @@ def splat(xw, yw, shape: tuple[int, int], channel=None, weight=None, num_channel
     ``channel`` (int per point, default 0) picks the image; ``weight`` (default 1) scales each point.
     NaN or inf points or weights raise ValueError (as do the other kernels' here).
     """
-    h, w = _sensor_size(shape, "shape")
+    size = _sensor_size(shape, "shape")
+    if size is None:  # (was "cannot unpack non-iterable NoneType object")
+        raise ValueError("shape must be (height, width), two positive integers, got None")
+    h, w = size
     if isinstance(num_channels, bool) or not isinstance(num_channels, (int, np.integer)) or num_channels < 1:
         raise ValueError(f"num_channels must be an integer >= 1, got {num_channels!r}")
     xw = _f64(xw, "xw", finite=True)

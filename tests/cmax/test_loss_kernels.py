@@ -578,3 +578,10 @@ def test_a_corner_weight_that_underflows_is_no_touched_cell(normalize, eps):
     scores = patch_scores(x, y, tau, pol, zero[None], zero[None], np.zeros(4, np.int64), 1, (H, W), eps)
     assert scores[0, 0] == pytest.approx((timestamp_images(x, y, tau, pol, zero, zero, 0.5, (H, W), eps)[1] ** 2)
                                          .sum(), rel=1e-12)
+
+
+def test_splat_names_a_missing_shape():
+    """splat(xw, yw, None) was Python's bare "cannot unpack non-iterable NoneType object" (timestamp_images says
+    what is wrong)."""
+    with pytest.raises(ValueError, match=r"^shape must be \(height, width\), two positive integers, got None"):
+        splat([1.0], [1.0], None)
