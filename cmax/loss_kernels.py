@@ -550,6 +550,7 @@ def timestamp_images(x, y, tau, pol, u, v, tau_ref: float, shape: tuple[int, int
     shape = _sensor_size(shape, "shape")  # (its own check took (True, 80) as a 1-row image)
     if shape is None:
         raise ValueError("shape must be (height, width), two positive integers, got None")
+    eps = _number(eps, "eps")  # (a string was numpy's bare isfinite TypeError, True an eps of 1)
     if not (np.isfinite(eps) and eps >= 0):
         raise ValueError(f"eps must be a finite number >= 0 (the denominator offset of T), got {eps}")
     tau_ref = _number(tau_ref, "tau_ref")
@@ -600,6 +601,7 @@ class TimestampLoss:
             raise ValueError("at least one reference time is needed")
         if not np.all(np.isfinite(self.tau_refs)):
             raise ValueError(f"tau_refs must be finite, got {self.tau_refs.tolist()}")
+        eps = _number(eps, "eps")  # (a string was a bare comparison TypeError, True an eps of 1)
         if not (eps >= 0 and np.isfinite(eps)):
             raise ValueError(f"eps must be a finite number >= 0, got {eps}")
         self.eps = float(eps)

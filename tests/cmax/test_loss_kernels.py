@@ -585,3 +585,16 @@ def test_splat_names_a_missing_shape():
     what is wrong)."""
     with pytest.raises(ValueError, match=r"^shape must be \(height, width\), two positive integers, got None"):
         splat([1.0], [1.0], None)
+
+
+def test_eps_must_be_one_real_number():
+    """A string eps was a bare comparison / isfinite TypeError naming nothing, and True was taken as an eps of 1."""
+    x, y, tau, pol, u, v = _window(4)
+    for bad in ("0.1", True, None, np.array([0.1, 0.2])):
+        with pytest.raises(TypeError, match="^eps must be a real number"):
+            TimestampLoss((H, W), eps=bad)
+        with pytest.raises(TypeError, match="^eps must be a real number"):
+            timestamp_loss(x, y, tau, pol, u, v, (H, W), eps=bad)
+        with pytest.raises(TypeError, match="^eps must be a real number"):
+            timestamp_images(x, y, tau, pol, u, v, 0.5, (H, W), eps=bad)
+    assert TimestampLoss((H, W), eps=np.float32(0.5)).eps == 0.5
