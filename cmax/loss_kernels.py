@@ -575,6 +575,11 @@ def normalize_mode(normalize) -> str:
     raise ValueError(f"normalize must be True, False or one of {NORMALIZE_MODES}, got {normalize!r}")
 
 
+def _overlap(a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether ``a`` and ``b`` share memory (the exact test only where their bounds overlap)."""
+    return bool(np.may_share_memory(a, b) and np.shares_memory(a, b))
+
+
 _CHECKED_KEPT = 4  # index and channel arrays remembered as checked, per loss
 
 
@@ -634,6 +639,12 @@ class TimestampLoss:
         if out is not None and not all(isinstance(a, np.ndarray) and a.shape == (n,) and a.dtype == np.float64
                                        and a.flags.c_contiguous and a.flags.writeable for a in out):
             raise ValueError(f"out must be two writable, contiguous float64 ({n},) arrays")
+        if out is not None and (_overlap(out[0], out[1]) or any(_overlap(g, a) for g in out
+                                                                  for a in (x, y, tau, pol, u, v))):
+            # (the kernel zeroes the gradient before it warps: out=(u, v) gave the loss of a flow zeroed part-way
+            # through, and out=(g, g) the sum dL/du + dL/dv as both)
+            raise ValueError("out must be two arrays of their own: they share memory with each other or with "
+                             "x, y, tau, pol, u, v")
         if not any(pol is seen for seen in self._pol_checked):
             if pol.dtype != np.int64:
                 raise TypeError(f"pol must be int64 channel indices (polarity_channel(p)), got {pol.dtype}")
@@ -682,7 +693,7 @@ class TimestampLoss:
         ``x, y, tau, u, v`` are float64 and ``pol`` int64 (0/1) 1-D arrays of one length (lengths and
         channels are checked, not values; use :func:`timestamp_loss` for validated, converting input).
         ``out``: with ``grad``, two contiguous float64 (N,) arrays the gradient is written to and returned
-        as, instead of new ones.
+        as, instead of new ones (sharing memory with neither each other nor the inputs).
         """
         n = self._check(x, y, tau, pol, u, v, out if grad else None)
         self._prepare(n)

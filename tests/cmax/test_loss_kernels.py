@@ -598,3 +598,23 @@ def test_eps_must_be_one_real_number():
         with pytest.raises(TypeError, match="^eps must be a real number"):
             timestamp_images(x, y, tau, pol, u, v, 0.5, (H, W), eps=bad)
     assert TimestampLoss((H, W), eps=np.float32(0.5)).eps == 0.5
+
+
+def test_out_must_not_share_memory_with_the_inputs_or_itself():
+    """The kernel zeroes the gradient before it warps the events: out=(u, v) computed the loss of a flow zeroed
+    part-way through (silently another loss), and out=(g, g) returned dL/du + dL/dv as both."""
+    x, y, tau, pol, u, v = _window(1)
+    loss = TimestampLoss((H, W))
+    value, gu, gv = loss(x, y, tau, pol, u, v)
+    buf = np.empty(2 * u.size)
+    for case in ("flow", "one array", "overlapping halves", "x"):
+        uu, vv = u.copy(), v.copy()  # (the flow as out is overwritten unless refused)
+        out = {"flow": (uu, vv), "one array": (gu.copy(),) * 2, "overlapping halves": (buf[:u.size],
+               buf[u.size - 1:-1]), "x": (np.empty_like(u), x)}[case]
+        with pytest.raises(ValueError, match="^out must be two arrays of their own"):
+            loss(x, y, tau, pol, uu, vv, out=out)
+    a, b = buf[:u.size], buf[u.size:]  # two halves of one buffer: their own memory
+    got = loss(x, y, tau, pol, u, v, out=(a, b))
+    assert got[0] == value and got[1] is a and got[2] is b
+    np.testing.assert_array_equal(a, gu)
+    np.testing.assert_array_equal(b, gv)
