@@ -491,7 +491,8 @@ def warp(x, y, tau, u, v, tau_ref: float):
     for name, a in (("y", y), ("tau", tau), ("u", u), ("v", v)):
         if np.shape(a) != (n,):
             raise ValueError(f"{name} must be 1-D with one entry per event ({n}, as x), got shape {np.shape(a)}")
-    dt = float(tau_ref) - real_array("tau", tau)
+    # (float(tau_ref) read the string "0.0" as a time and True as 1)
+    dt = _number(tau_ref, "tau_ref") - real_array("tau", tau)
     return (real_array("x", x) + dt * real_array("u", u), real_array("y", y) + dt * real_array("v", v))
 
 

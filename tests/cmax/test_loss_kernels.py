@@ -618,3 +618,12 @@ def test_out_must_not_share_memory_with_the_inputs_or_itself():
     assert got[0] == value and got[1] is a and got[2] is b
     np.testing.assert_array_equal(a, gu)
     np.testing.assert_array_equal(b, gv)
+
+
+def test_warp_reference_time_must_be_one_real_number():
+    """float(tau_ref) read the string "0.0" as a time and True as 1 (the IWE objectives reach warp with theirs)."""
+    one = [1.0]
+    for bad in ("0.0", True, None, [0.0]):
+        with pytest.raises(TypeError, match="^tau_ref must be a real number"):
+            warp(one, one, [0.5], one, one, bad)
+    assert warp(one, one, [0.5], one, one, np.float32(1.0))[0][0] == 1.5
