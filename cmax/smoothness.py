@@ -11,12 +11,14 @@ from __future__ import annotations
 
 import numpy as np
 
+from ._arrays import real_f64
+
 __all__ = ["charbonnier", "charbonnier_smoothness"]
 
 
 def charbonnier(a: np.ndarray, eps: float = 1e-3) -> np.ndarray:
     """rho(a) = sqrt(a^2 + eps^2), elementwise."""
-    a = np.asarray(a, dtype=np.float64)
+    a = real_f64(a, "a")
     return np.sqrt(a * a + eps * eps)
 
 
@@ -27,7 +29,9 @@ def charbonnier_smoothness(flow: np.ndarray, eps: float = 1e-3,
     Any number of channels is accepted (each is smoothed on its own); ``eps`` is the Charbonnier
     constant (0: rho = |a|, whose gradient is taken as 0 where neighbours are equal).
     """
-    f = np.asarray(flow, dtype=np.float64)
+    # (np.asarray(flow, dtype=np.float64) took a complex field with only numpy's ComplexWarning, its imaginary part
+    # dropped, and a bool one as 0 / 1: the TypeError of cmax._arrays.real_f64, as census's images)
+    f = real_f64(flow, "flow")
     if f.ndim != 3:
         raise ValueError(f"flow must have shape (C, H, W), got {f.shape}")
     value = 0.0

@@ -79,3 +79,14 @@ def test_does_not_modify_input_and_bad_shape():
     np.testing.assert_array_equal(flow, copy)
     with pytest.raises(ValueError, match=r"shape \(C, H, W\)"):
         charbonnier_smoothness(np.zeros((3, 3)))
+
+
+def test_fields_that_hold_no_real_numbers_are_refused():
+    """A complex field lost its imaginary part with only numpy's ComplexWarning, a bool one was smoothed as 0 / 1."""
+    flow = np.random.default_rng(4).normal(size=(2, 3, 3))
+    for bad, kind in ((flow + 1j, "complex128"), (flow > 0, "bool")):
+        with pytest.raises(TypeError, match=f"^flow must hold real numbers, got {kind} values"):
+            charbonnier_smoothness(bad)
+        with pytest.raises(TypeError, match=f"^a must hold real numbers, got {kind} values"):
+            charbonnier(bad)
+    assert charbonnier_smoothness(flow.astype(np.float32))[0] == pytest.approx(charbonnier_smoothness(flow)[0])
