@@ -58,7 +58,18 @@ __all__ = ["DEMO_SEQUENCES", "EGODEPTH_SEQUENCES", "MVSEC_SEQUENCES", "DemoError
            "default_egodepth_checkpoint", "run_demo"]
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-REAL_RECORDING = REPO_ROOT / "tests" / "data" / "davis346_sample.npz"
+
+
+def _bundled_recording(name: str = "davis346_sample.npz") -> Path:
+    """The real recording the demo solves: the installed package's copy (``scripts/demo_data/``, which
+    pyproject.toml fills from the repository's ``tests/data/``), else the repository's own (a source checkout, an
+    editable install); the installed path where neither is there (the demo then notes it and skips the step)."""
+    installed = Path(__file__).resolve().parent / "demo_data" / name
+    in_repo = REPO_ROOT / "tests" / "data" / name
+    return in_repo if not installed.is_file() and in_repo.is_file() else installed
+
+
+REAL_RECORDING = _bundled_recording()
 CACHE_FORMAT = 1
 
 METHOD_PATCH = "CMax patch flow"

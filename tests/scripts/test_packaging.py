@@ -1,0 +1,109 @@
+"""The installed package (``pip install .``, not editable): the wheel built from the tree holds every module and
+every file the commands open beside them (the kept checkpoints and their training statistics, the demo's real
+recording and its licence), and none of the tests, benchmarks or caches; the demo finds its files in that layout."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+PACKAGES = ("cmax", "eval", "learned", "scripts")
+
+
+def _pyproject() -> dict:
+    import tomllib
+
+    with open(ROOT / "pyproject.toml", "rb") as fh:
+        return tomllib.load(fh)
+
+
+def test_every_package_of_the_tree_is_listed():
+    """pyproject.toml lists its packages (a find would miss the demo's data package): one added to the tree but
+    not to the list would be left out of the wheel."""
+    setup = _pyproject()["tool"]["setuptools"]
+    found = {".".join(p.parent.relative_to(ROOT).parts) for top in PACKAGES for p in (ROOT / top).rglob("*.py")
+             if "__pycache__" not in p.parts}
+    found |= {".".join(p.relative_to(ROOT).parts) for top in PACKAGES for p in (ROOT / top).rglob("*")  # data
+              if p.is_dir() and p.name != "__pycache__" and not p.name.startswith(".")
+              and any(q.is_file() for q in p.iterdir())}
+    assert set(setup["packages"]) == found | set(setup.get("package-dir", {}))
+
+
+@pytest.fixture(scope="module")
+def wheel(tmp_path_factory) -> Path:
+    """The wheel built (setuptools' own backend, no network) from a copy of the tree into which numba and Python
+    caches and a hypothesis database were put, as a working clone has them."""
+    pytest.importorskip("setuptools.build_meta")
+    tree = tmp_path_factory.mktemp("tree")
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy2(ROOT / name, tree / name)
+    for top in (*PACKAGES, "tests/data"):
+        shutil.copytree(ROOT / top, tree / top, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+    for cache in (tree / "cmax" / "__pycache__", tree / "eval" / "simulator" / "__pycache__",
+                  tree / "learned" / "__pycache__"):
+        cache.mkdir()
+        for name in ("ops.kernel-10.py311.nbi", "ops.kernel-10.py311.1.nbc", "ops.numba-deps",
+                     "ops.cpython-311.pyc"):
+            (cache / name).write_bytes(b"cache")
+    (tree / "tests" / "data" / ".hypothesis").mkdir()
+    (tree / "tests" / "data" / ".hypothesis" / "examples.bin").write_bytes(b"cache")
+    out = tmp_path_factory.mktemp("wheel")
+    build = f"from setuptools import build_meta; build_meta.build_wheel({str(out)!r})"
+    done = subprocess.run([sys.executable, "-c", build], cwd=tree, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    (found,) = out.glob("*.whl")
+    return found
+
+
+def test_the_wheel_holds_the_modules_and_the_files_the_commands_open(wheel):
+    with zipfile.ZipFile(wheel) as z:
+        names = set(z.namelist())
+    modules = {p.relative_to(ROOT).as_posix() for top in PACKAGES for p in (ROOT / top).rglob("*.py")
+               if "__pycache__" not in p.parts}
+    assert modules <= names, sorted(modules - names)
+    checkpoints = sorted((ROOT / "learned" / "checkpoints").glob("*.pt"))
+    assert checkpoints
+    needed = {f"learned/checkpoints/{p.name}" for p in checkpoints}
+    needed |= {f"learned/checkpoints/{p.stem}_training_stats.json" for p in checkpoints
+               if p.with_name(p.stem + "_training_stats.json").is_file()}
+    needed |= {"learned/checkpoints/README.md", "scripts/demo_data/davis346_sample.npz",
+               "scripts/demo_data/LICENSE-davis346_sample"}
+    assert needed <= names, sorted(needed - names)
+
+    def stray(name: str) -> bool:
+        parts = name.split("/")
+        return (parts[0] not in PACKAGES and not parts[0].endswith(".dist-info")) or "__pycache__" in parts \
+            or any(p.startswith(".") for p in parts) or name.endswith((".nbi", ".nbc", ".pyc", ".numba-deps"))
+
+    assert not sorted(filter(stray, names)), sorted(filter(stray, names))
+
+
+def test_the_demo_finds_its_files_in_the_installed_layout(wheel, tmp_path):
+    """Unpacked as pip installs it, run from another folder: the checkpoints, the egomotion + depth network's
+    training statistics and the real recording are the package's own files."""
+    site = tmp_path / "site"
+    with zipfile.ZipFile(wheel) as z:
+        z.extractall(site)
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    code = ("import scripts.demo as d\n"
+            "ego = d.default_egodepth_checkpoint()\n"
+            "stats = ego.with_name(ego.stem + '_training_stats.json')\n"
+            "for p in (d.default_checkpoint(), ego, stats, d.REAL_RECORDING):\n"
+            "    print(p.resolve(), p.is_file())\n")
+    done = subprocess.run([sys.executable, "-c", code], cwd=elsewhere, capture_output=True, text=True, timeout=120,
+                          env={**os.environ, "PYTHONPATH": str(site)})
+    assert done.returncode == 0, done.stderr
+    lines = done.stdout.splitlines()
+    assert len(lines) == 4
+    for line in lines:
+        path, exists = line.rsplit(" ", 1)
+        assert Path(path).is_relative_to(site.resolve()) and exists == "True", line
+    assert list(elsewhere.iterdir()) == []
