@@ -5,6 +5,7 @@ recording and its licence), and none of the tests, benchmarks or caches; the dem
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -40,7 +41,11 @@ def test_every_package_of_the_tree_is_listed():
 def wheel(tmp_path_factory) -> Path:
     """The wheel built (setuptools' own backend, no network) from a copy of the tree into which numba and Python
     caches and a hypothesis database were put, as a working clone has them."""
-    pytest.importorskip("setuptools.build_meta")
+    setuptools = pytest.importorskip("setuptools")
+    (needed,) = (int(r.split(">=")[1].split(".")[0]) for r in _pyproject()["build-system"]["requires"]
+                 if re.match(r"setuptools\s*>=", r))
+    if int(setuptools.__version__.split(".")[0]) < needed:
+        pytest.skip(f"setuptools {setuptools.__version__} here; pyproject.toml's build needs >= {needed}")
     tree = tmp_path_factory.mktemp("tree")
     for name in ("pyproject.toml", "README.md"):
         shutil.copy2(ROOT / name, tree / name)
@@ -59,7 +64,15 @@ def wheel(tmp_path_factory) -> Path:
     done = subprocess.run([sys.executable, "-c", build], cwd=tree, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     (found,) = out.glob("*.whl")
+    (out / "build.log").write_text(done.stdout + done.stderr)
     return found
+
+
+def test_the_build_has_no_deprecated_configuration(wheel):
+    """setuptools names a date after which a deprecated pyproject.toml setting no longer builds (``pip install .``
+    takes the newest setuptools that ``build-system.requires`` allows)."""
+    log = (wheel.parent / "build.log").read_text()
+    assert "DeprecationWarning" not in log, log[log.find("DeprecationWarning") - 200:][:1500]
 
 
 def test_the_wheel_holds_the_modules_and_the_files_the_commands_open(wheel):
