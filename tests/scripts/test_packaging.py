@@ -19,7 +19,10 @@ PACKAGES = ("cmax", "eval", "learned", "scripts")
 
 
 def _pyproject() -> dict:
-    import tomllib
+    try:
+        import tomllib
+    except ImportError:  # Python 3.10: the package requires the backport there
+        import tomli as tomllib
 
     with open(ROOT / "pyproject.toml", "rb") as fh:
         return tomllib.load(fh)
@@ -120,3 +123,18 @@ def test_the_demo_finds_its_files_in_the_installed_layout(wheel, tmp_path):
         path, exists = line.rsplit(" ", 1)
         assert Path(path).is_relative_to(site.resolve()) and exists == "True", line
     assert list(elsewhere.iterdir()) == []
+
+
+def test_python_3_10_gets_the_toml_reader():
+    """``requires-python`` allows 3.10, whose standard library has no tomllib: ``cmax train --config cfg.toml``
+    (learned.train.TrainConfig.from_toml) needs the tomli backport there, so the package requires it on 3.10."""
+    requirements = pytest.importorskip("packaging.requirements")
+    specifiers = pytest.importorskip("packaging.specifiers")
+    project = _pyproject()["project"]
+    if not specifiers.SpecifierSet(project["requires-python"]).contains("3.10"):
+        pytest.skip(f"requires-python {project['requires-python']}: no Python 3.10")
+    reqs = [requirements.Requirement(r) for r in project["dependencies"]]
+    tomli = [r for r in reqs if r.name == "tomli"]
+    assert len(tomli) == 1 and tomli[0].marker is not None
+    assert tomli[0].marker.evaluate({"python_version": "3.10"})
+    assert not tomli[0].marker.evaluate({"python_version": "3.11"})
