@@ -13,6 +13,12 @@ of ``fused_bfgs.py`` ran the old callee (out-of-range indexing, a segfault here 
 own source and of the package modules it imports (transitively), kept beside its cache files; where the
 fingerprint changed, that module's cache files are deleted before any kernel runs, so numba recompiles
 them. It runs for ``cmax`` when this module is imported, and for ``eval.simulator`` from its package.
+
+An installed copy (``pip install .``: the packages in a ``site-packages`` folder) keeps its kernels' cache files in
+numba's user-wide cache (``~/.cache/numba``) instead of beside its modules: pip knows nothing of files written
+there, so ``pip uninstall`` left them, and the folders they kept (``site-packages/eval/simulator/__pycache__``) made
+``eval`` an empty namespace package that shadowed a later editable install of the project (``cmax simulate``:
+ImportError). ``NUMBA_CACHE_DIR`` still comes first; other libraries' kernels keep numba's own choice.
 """
 
 from __future__ import annotations
@@ -37,15 +43,22 @@ def _can_write_under(path: str) -> bool:
     return os.path.isdir(path) and os.access(path, os.W_OK | os.X_OK)
 
 
+def _installed(package_dir) -> bool:
+    """Whether ``package_dir`` lies in an installation's ``site-packages`` (``pip install .``, not editable) rather
+    than in a source tree (a clone, an editable install)."""
+    return any(part in ("site-packages", "dist-packages") for part in Path(os.path.abspath(package_dir)).parts)
+
+
 def _cache_fallback() -> str | None:
     """A per-user temporary folder for numba's cache where it has nowhere else to write one (a read-only
     install run by a user without a home folder: numba's ``cache=True`` kernels would fail to compile with
-    "no locator available"); None where the package's ``__pycache__`` or the user cache can be written."""
+    "no locator available"); None where a source tree's ``__pycache__`` or the user cache can be written."""
     if os.environ.get("NUMBA_CACHE_DIR"):
         return None
     here = os.path.dirname(os.path.abspath(__file__))
     xdg = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    if _can_write_under(os.path.join(here, "__pycache__")) or _can_write_under(os.path.join(xdg, "numba")):
+    in_tree = not _installed(here) and _can_write_under(os.path.join(here, "__pycache__"))
+    if in_tree or _can_write_under(os.path.join(xdg, "numba")):
         return None
     import tempfile
 
@@ -70,6 +83,47 @@ import numpy as np  # noqa: E402
 if "NUMBA_THREADING_LAYER" in os.environ:
     numba.config.THREADING_LAYER = os.environ["NUMBA_THREADING_LAYER"]
 
+#: The project's top-level packages; their folders lie side by side (in the checkout or in ``site-packages``).
+_PACKAGES = ("cmax", "eval", "learned", "scripts")
+_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _keep_caches_out_of_the_installation() -> bool:
+    """In an installed copy, have numba cache this project's kernels in its user-wide cache folder, not beside the
+    modules (numba's first choice wherever it can write there); after ``NUMBA_CACHE_DIR``, which is still obeyed.
+    Returns whether the locator was added (not for a source tree, nor a numba without the classes it extends)."""
+    if not _installed(_ROOT):
+        return False
+    try:
+        from numba.core import caching
+
+        impl = getattr(caching, "CacheImpl", None) or caching._CacheImpl
+        user_wide = getattr(caching, "UserWideCacheLocator", None) or caching._UserWideCacheLocator
+        locators = impl._locator_classes
+    except (ImportError, AttributeError):  # another numba: its own choice (in-tree where writable)
+        return False
+    if any(getattr(c, "cmax_installed", False) for c in locators):
+        return True
+    own = tuple(os.path.join(_ROOT, p) + os.sep for p in _PACKAGES)
+
+    class InstalledPackageCacheLocator(user_wide):
+        """numba's user-wide cache locator, for this installed project's files only."""
+
+        cmax_installed = True
+
+        @classmethod
+        def from_function(cls, py_func, py_file):
+            if not os.path.abspath(py_file).startswith(own):
+                return None
+            return super().from_function(py_func, py_file)
+
+    first = 1 if locators and "UserProvided" in locators[0].__name__ else 0
+    locators.insert(first, InstalledPackageCacheLocator)
+    return True
+
+
+_USER_WIDE_WHEN_INSTALLED = _keep_caches_out_of_the_installation()
+
 __all__ = ["check_num_threads", "drop_stale_caches"]
 
 _STAMP = ".numba-deps"
@@ -87,9 +141,9 @@ def _imported_modules(source: str, package: str) -> set[str]:
 
 
 def _cache_dirs(package_dir: Path) -> list[Path]:
-    """Where numba may keep the package's cache files: its ``__pycache__``, ``NUMBA_CACHE_DIR`` and the
-    user-wide cache (the last two under numba's per-directory subfolder name)."""
-    dirs = [package_dir / "__pycache__"]
+    """Where numba may keep the package's cache files: its ``__pycache__`` (not for an installed copy),
+    ``NUMBA_CACHE_DIR`` and the user-wide cache (the last two under numba's per-directory subfolder name)."""
+    dirs = [] if _USER_WIDE_WHEN_INSTALLED and _installed(package_dir) else [package_dir / "__pycache__"]
     path = os.path.abspath(package_dir)  # as numba names the folder: its name and the sha1 of its path
     sub = os.path.basename(path) + "_" + hashlib.sha1(path.encode()).hexdigest()
     if numba.config.CACHE_DIR:
@@ -133,10 +187,10 @@ def drop_stale_caches(package_dir, package: str) -> list[str]:
         for m in sorted(closure):
             digest.update(m.encode() + b"\0" + hashlib.sha256(sources[m]).digest())
         fingerprint = digest.hexdigest()
-        for k, cache in enumerate(caches):
+        for cache in caches:
             stamp = cache / (module + _STAMP)
             try:
-                if k == 0:  # the in-tree cache, which numba creates at the first import anyway
+                if cache == root / "__pycache__":  # the in-tree cache, which numba creates at the first import anyway
                     cache.mkdir(exist_ok=True)
                 if not cache.is_dir() or (stamp.is_file() and stamp.read_text().strip() == fingerprint):
                     continue

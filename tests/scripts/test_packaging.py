@@ -101,12 +101,18 @@ def test_the_wheel_holds_the_modules_and_the_files_the_commands_open(wheel):
     assert not sorted(filter(stray, names)), sorted(filter(stray, names))
 
 
+def _install(wheel: Path, tmp_path: Path) -> Path:
+    """The wheel unpacked as pip installs it (``.../site-packages``); returns that folder."""
+    site = tmp_path / "lib" / "site-packages"
+    with zipfile.ZipFile(wheel) as z:
+        z.extractall(site)
+    return site
+
+
 def test_the_demo_finds_its_files_in_the_installed_layout(wheel, tmp_path):
     """Unpacked as pip installs it, run from another folder: the checkpoints, the egomotion + depth network's
     training statistics and the real recording are the package's own files."""
-    site = tmp_path / "site"
-    with zipfile.ZipFile(wheel) as z:
-        z.extractall(site)
+    site = _install(wheel, tmp_path)
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
     code = ("import scripts.demo as d\n"
@@ -115,7 +121,7 @@ def test_the_demo_finds_its_files_in_the_installed_layout(wheel, tmp_path):
             "for p in (d.default_checkpoint(), ego, stats, d.REAL_RECORDING):\n"
             "    print(p.resolve(), p.is_file())\n")
     done = subprocess.run([sys.executable, "-c", code], cwd=elsewhere, capture_output=True, text=True, timeout=120,
-                          env={**os.environ, "PYTHONPATH": str(site)})
+                          env={**os.environ, "PYTHONPATH": str(site), "XDG_CACHE_HOME": str(tmp_path / "cache")})
     assert done.returncode == 0, done.stderr
     lines = done.stdout.splitlines()
     assert len(lines) == 4
@@ -138,3 +144,30 @@ def test_python_3_10_gets_the_toml_reader():
     assert len(tomli) == 1 and tomli[0].marker is not None
     assert tomli[0].marker.evaluate({"python_version": "3.10"})
     assert not tomli[0].marker.evaluate({"python_version": "3.11"})
+
+
+def test_the_installed_kernels_cache_outside_site_packages(wheel, tmp_path):
+    """numba's cache files (and the stale-cache guard's stamps) of an installed copy go to the user-wide cache:
+    beside the modules pip knows nothing of them, ``pip uninstall`` left them, and the folders they kept made
+    ``eval`` an empty namespace package that shadowed a later editable install (``cmax simulate``: ImportError)."""
+    site = _install(wheel, tmp_path)
+    cache = tmp_path / "cache"
+    code = ("import numpy as np\n"
+            "from cmax.stereo_matching import _integral\n"
+            "out = np.zeros((4, 5))\n"
+            "_integral(np.ones((3, 4)), out)\n"
+            "from eval.simulator.dvs import _count\n"
+            "print(out[-1, -1], _count(np.zeros(2), np.arange(2), np.ones(2), np.ones(2), np.ones(2)))\n")
+    env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
+    env.update(PYTHONPATH=str(site), XDG_CACHE_HOME=str(cache), PYTHONDONTWRITEBYTECODE="1")
+    done = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=300,
+                          env=env)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split() == ["12.0", "4"]
+    (record,) = site.glob("*.dist-info/RECORD")
+    listed = {line.split(",")[0] for line in record.read_text().splitlines()}
+    unlisted = sorted(p.relative_to(site).as_posix() for p in site.rglob("*") if p.is_file()
+                      and p.relative_to(site).as_posix() not in listed)
+    assert unlisted == []  # pip uninstall removes all of it
+    written = {p.name.split(".")[0] for p in cache.rglob("*.nbi")}
+    assert {"stereo_matching", "dvs"} <= written, sorted(cache.rglob("*"))
