@@ -781,7 +781,8 @@ class PatchFlowSolver:
     def _start(self, levels: list[_Level], counter) -> tuple[np.ndarray, int]:
         """Initial parameters of the first patch grid, and the iterations spent to find them.
 
-        The global flow is the searched flow (the grid includes zero) that scores best over the whole
+        The global flow is the searched flow (the grid includes zero where ``search_steps`` is odd) that scores
+        best over the whole
         image, refined by L-BFGS at level 0; then every patch of the first grid may switch to its own best searched flow
         (:meth:`_switch`), so a scene with several motions is not pulled to their average.
         """

@@ -9,7 +9,8 @@ sum of the shares of its own events (``owner``):
 
     score[k, p] = sum_{i: owner_i = p} sum_q w_iq T_q^2 / S1_q.
 
-Summed over patches this is the timestamp loss at the middle reference (up to the ``eps`` in T).
+Summed over patches this is the timestamp loss at the middle reference (``sum_i w_iq / S1_q = 1`` in every
+touched cell, so the ``eps`` in T changes nothing in the identity).
 Scoring events by where they come from, not by where they land, means a field cannot improve a
 patch's score by pushing its events into a neighbour's area.
 """
