@@ -455,6 +455,11 @@ def describe(path: str | os.PathLike, time_unit: str | None = None) -> dict:
     elif (path.name.lower() == "forward_timestamps.txt" or path.suffix.lower() == ".csv"
           or (path.suffix.lower() == ".txt" and _looks_like_spans(path))):  # (DSEC's windows)
         facts = _timestamps(path)
+    elif path.name == "metrics.json":  # (an evaluation's file: its folder's facts, as for the folder itself)
+        facts = _evaluation(path.parent)
+    elif path.suffix.lower() == ".json":  # (was tried as HDF5: "not an .npz, .txt, .pt, .yaml or HDF5 file")
+        raise InfoError(f"{path}: a JSON file that is no evaluation's metrics.json (cmax info reads an evaluation's "
+                        "metrics.json, or its folder)")
     elif path.suffix.lower() == ".png":
         facts = _flow_png(path)
     elif path.suffix.lower() == ".npz" or is_event_text(path):

@@ -48,6 +48,10 @@ def test_events_data_gt_result_and_evaluation(files, capsys):
         k = f["status"].shape[0]
     assert "result file, method" in out and f"  {k} windows" in out and f"  ok {k}" in out
     assert "  flow: aee 1, outlier_pct 0" in out  # the evaluation's AEE: the prediction is 1 px off
+    # the evaluation's metrics.json itself reads as its folder (it was tried as HDF5 and refused as such)
+    rc, by_file, err = cli(capsys, files["eval"] / "metrics.json")
+    rc2, by_folder, _ = cli(capsys, files["eval"])
+    assert rc == rc2 == 0 and by_file.replace(str(files["eval"] / "metrics.json"), str(files["eval"])) == by_folder
 
 
 def test_counts_of_one_are_singular(tmp_path, capsys):
@@ -206,6 +210,9 @@ def test_paths_it_does_not_know(files, tmp_path, capsys):
         rc, out, err = cli(capsys, tmp_path / "ev")
         assert rc == 2 and out == "" and err == (f"cmax: error: {tmp_path / 'ev' / 'metrics.json'}: not an evaluation "
                                                  f"({key} is a JSON {kind}, not an object)\n"), err
+    (tmp_path / "stats.json").write_text(json.dumps({"mean_depth_m": 8.0}))  # (baseline --save-stats')
+    rc, _, err = cli(capsys, tmp_path / "stats.json")
+    assert rc == 2 and "stats.json: a JSON file that is no evaluation's metrics.json" in err, err
     (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
     rc, _, err = cli(capsys, tmp_path / "bad.pt")
     assert rc == 2 and "bad.pt: not a torch checkpoint (torch.save's zip archive); it is a file starting" in err
