@@ -373,6 +373,14 @@ class MvsecData(LazyHdf5):
         if ts.dtype.kind == "f" and ts.dtype.itemsize < 8 and ts.ndim == 1 and ts.shape[0]:  # the events' rule
             self._check_time_resolution("imu_ts", ts.dtype, (ts[0], ts[-1]), "the IMU's times",
                                         "the windows' gyro rates are lost")
+        imu, ts = self._dataset("imu"), self._dataset("imu_ts")
+        # (unchecked, a (K, 3) gyro-only array or a (K, 1) time column reached --gyro's reader, whose error named
+        # no file)
+        if ts.ndim != 1:
+            raise self._err("imu_ts", f"must be 1-D, one time per IMU sample, got shape {ts.shape}")
+        if imu.shape != (ts.shape[0], 6):
+            raise self._err("imu", f"must have shape ({ts.shape[0]}, 6) (ax, ay, az, wx, wy, wz per imu_ts entry), got "
+                            f"{imu.shape}")
         return (np.asarray(self._read("imu"), np.float64), np.asarray(self._read("imu_ts"), np.float64))
 
     # -- events ---------------------------------------------------------------------------------------

@@ -346,6 +346,34 @@ def test_float32_imu_times_are_held_to_the_events_rule(tmp_path):
         data.imu()
 
 
+def test_imu_arrays_of_other_shapes_are_named(tmp_path):
+    """An imu that is not (K, 6) beside imu_ts (K,) is refused naming the file and key (it reached --gyro's reader,
+    whose error named no file)."""
+    ev = _events(200, 7)
+    ts = 1000.0 + np.arange(50) / 1000.0
+    path = write_mvsec_data(tmp_path / "i_data.hdf5", {"left": {"events": ev, "sensor_size": (H, W)}},
+                            imu=(np.zeros((50, 6)), ts))
+
+    def gyro_only(f):
+        del f["davis/left/imu"]
+        f["davis/left/imu"] = np.zeros((50, 3))
+
+    _edit(path, gyro_only)
+    with MvsecData(path) as data, pytest.raises(MvsecFormatError, match=r"i_data.hdf5: davis/left/imu: must have "
+                                                                        r"shape \(50, 6\).*got \(50, 3\)"):
+        data.imu()
+
+    def column(f):
+        del f["davis/left/imu"]
+        f["davis/left/imu"] = np.zeros((50, 6))
+        del f["davis/left/imu_ts"]
+        f["davis/left/imu_ts"] = ts[:, None]
+
+    _edit(path, column)
+    with MvsecData(path) as data, pytest.raises(MvsecFormatError, match=r"davis/left/imu_ts: must be 1-D"):
+        data.imu()
+
+
 def test_writer_validates_and_is_atomic(tmp_path):
     ev = _events(100, 5)
     with pytest.raises(MvsecFormatError, match="not sorted"):
