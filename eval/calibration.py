@@ -345,37 +345,77 @@ def _newton_settings(iterations, tol) -> tuple[int, float]:
     return iterations, tol
 
 
+def _equidistant_theta_max(k) -> float:
+    """The largest angle the equidistant model of ``k`` inverts: the smallest ``theta > 0`` at which ``theta_d(theta)``
+    stops increasing (``d theta_d / d theta = 1 + 3 k1 theta^2 + 5 k2 theta^4 + 7 k3 theta^6 + 9 k4 theta^8 = 0``;
+    beyond it the curve folds back and a distorted radius has a second, spurious preimage), at most pi/2."""
+    roots = np.roots([9.0 * k[3], 7.0 * k[2], 5.0 * k[1], 3.0 * k[0], 1.0])  # in theta^2
+    real = roots.real[(np.abs(roots.imag) <= 1e-12 * np.abs(roots)) & (roots.real > 0)]
+    return float(min(np.sqrt(real.min()), np.pi / 2)) if real.size else np.pi / 2
+
+
+#: :func:`undistort_equidistant` takes a point as inverted where the distortion of its answer is within this of the
+#: distorted radius (radians: 2e-10 px at f = 200 px), times the radius beyond 1; NaN where it is not.
+EQUIDISTANT_RESIDUAL_TOL = 1e-12
+
+
 def undistort_equidistant(xd, yd, k, *, iterations: int = 50,
                           tol: float = 1e-14) -> tuple[np.ndarray, np.ndarray]:
-    """Invert :func:`distort_equidistant` by Newton's method on ``theta_d(theta)``.
+    """Invert :func:`distort_equidistant` by Newton's method on ``theta_d(theta)``, kept inside a bracket of the
+    root (a bisection step wherever Newton's would leave it).
 
     Args:
         xd, yd: distorted normalised coordinates.
         k: (4,) coefficients k1..k4.
         iterations: Newton steps at most; tol: stop when every step is below it (radians).
     Returns:
-        (xn, yn) undistorted normalised coordinates, float64; NaN where the model cannot be inverted
-        (theta outside [0, pi/2) or a non-increasing distortion curve).
+        (xn, yn) undistorted normalised coordinates, float64; NaN where the model cannot be inverted: a radius
+        ``theta_d`` the curve does not reach before it stops increasing (the first ``theta`` where
+        ``d theta_d / d theta <= 0``, or pi/2), or where the steps did not bring ``theta_d(theta)`` within
+        :data:`EQUIDISTANT_RESIDUAL_TOL` of it. (Plain Newton from ``theta = theta_d`` cycled without converging
+        on strongly curved lenses, and returned the point it stopped at, or NaN where the inverse exists.)
     """
     k = _coeffs(k)
     iterations, tol = _newton_settings(iterations, tol)
     xd = np.asarray(xd, dtype=np.float64)
     yd = np.asarray(yd, dtype=np.float64)
     theta_d = np.hypot(xd, yd)
-    theta = theta_d.copy()
-    for _ in range(iterations):
-        t2 = theta * theta
-        g = theta * (1.0 + t2 * (k[0] + t2 * (k[1] + t2 * (k[2] + t2 * k[3])))) - theta_d
-        dg = 1.0 + t2 * (3 * k[0] + t2 * (5 * k[1] + t2 * (7 * k[2] + t2 * 9 * k[3])))
-        with np.errstate(invalid="ignore", divide="ignore"):
-            step = g / dg
-        theta = theta - step
-        if np.all(~np.isfinite(step) | (np.abs(step) < tol)):
-            break
-    t2 = theta * theta
-    dg = 1.0 + t2 * (3 * k[0] + t2 * (5 * k[1] + t2 * (7 * k[2] + t2 * 9 * k[3])))
-    bad = ~np.isfinite(theta) | (theta < 0) | (theta >= np.pi / 2) | (dg <= 0)
-    with np.errstate(invalid="ignore", divide="ignore"):
+
+    def curve(t):
+        t2 = t * t
+        return (t * (1.0 + t2 * (k[0] + t2 * (k[1] + t2 * (k[2] + t2 * k[3])))),
+                1.0 + t2 * (3 * k[0] + t2 * (5 * k[1] + t2 * (7 * k[2] + t2 * 9 * k[3]))))
+
+    theta_max = _equidistant_theta_max(k)
+    reach = curve(theta_max)[0]  # theta_d(theta) increases from 0 to this on [0, theta_max]
+    inside = np.isfinite(theta_d) & (theta_d < reach)
+    lo = np.zeros_like(theta_d)
+    hi = np.full_like(theta_d, theta_max)
+    theta = np.where(inside, np.minimum(theta_d, theta_max), 0.0)
+    last = hi - lo  # the last step taken
+    done = ~inside
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        for _ in range(iterations):
+            g, dg = curve(theta)
+            g = g - theta_d
+            lo = np.where(g < 0, theta, lo)
+            hi = np.where(g > 0, theta, hi)
+            newton = theta - g / dg
+            # Newton's step where it stays in the bracket and is at most half the last step (far from the root, on
+            # a steep curve, it shrinks slowly; a step of a few float64 spacings is rounding), else the bracket's
+            # midpoint
+            size = np.abs(newton - theta)
+            use = (np.isfinite(newton) & (newton >= lo) & (newton <= hi)
+                   & (size <= np.maximum(0.5 * last, 1e-15 * theta)))
+            new = np.where(done | (g == 0), theta, np.where(use, newton, 0.5 * (lo + hi)))
+            step = np.abs(new - theta)
+            last = np.where(use, size, 0.5 * (hi - lo))
+            theta = new
+            done |= step < tol
+            if np.all(done):
+                break
+        residual = np.abs(curve(theta)[0] - theta_d) / np.maximum(1.0, theta_d)
+        bad = ~inside | ~(residual <= EQUIDISTANT_RESIDUAL_TOL)
         scale = np.where(theta_d > 1e-12, np.tan(theta) / np.where(theta_d > 1e-12, theta_d, 1.0), 1.0)
     scale = np.where(bad, np.nan, scale)
     return xd * scale, yd * scale

@@ -74,6 +74,53 @@ def test_undistort_inverts_distort():
         distort_equidistant(0.1, 0.1, [0.1, 0.2])
 
 
+def _smallest_theta(theta_d, k):
+    """The naive inverse of the equidistant curve: the smallest theta in [0, pi/2) with theta_d(theta) = theta_d, by
+    bisection on a fine grid's first sign change."""
+    t = np.linspace(0.0, np.pi / 2, 200001)[:-1]
+    g = t * (1 + k[0] * t**2 + k[1] * t**4 + k[2] * t**6 + k[3] * t**8) - theta_d
+    i = int(np.argmax(g >= 0))
+    if i == 0:  # (theta_d = 0)
+        return 0.0
+    lo, hi = t[i - 1], t[i]
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        if mid * (1 + k[0] * mid**2 + k[1] * mid**4 + k[2] * mid**6 + k[3] * mid**8) < theta_d:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
+def test_undistort_equidistant_of_a_strongly_curved_lens_is_the_naive_inverse():
+    """Plain Newton from theta = theta_d cycled without converging on this (monotone) lens past about 75 degrees:
+    it returned NaN where the inverse exists, and at theta = 1.345 a finite point 67 times too close to the centre
+    (the one it stopped at, never checked)."""
+    k = np.array([-0.0034, 0.098, 0.029, -0.012])
+    theta = np.linspace(0.0, 1.5, 301)
+    assert np.all(1 + 3 * k[0] * theta**2 + 5 * k[1] * theta**4 + 7 * k[2] * theta**6 + 9 * k[3] * theta**8 > 0)
+    theta = np.append(theta, 1.3451933118298016)
+    direction = np.linspace(0.0, 2 * np.pi, theta.size)
+    xn, yn = np.tan(theta) * np.cos(direction), np.tan(theta) * np.sin(direction)
+    xd, yd = distort_equidistant(xn, yn, k)
+    xu, yu = undistort_equidistant(xd, yd, k)
+    naive = np.array([_smallest_theta(td, k) for td in np.hypot(xd, yd)])
+    np.testing.assert_allclose(naive, theta, atol=1e-9)  # (the reference itself)
+    assert not np.isnan(xu).any()
+    np.testing.assert_allclose(np.arctan(np.hypot(xu, yu)), naive, atol=1e-9)
+    np.testing.assert_allclose(np.arctan2(yu, xu) % (2 * np.pi), np.arctan2(yd, xd) % (2 * np.pi), atol=1e-9)
+    # past the lens's fold (theta_d(theta) stops increasing at 0.907 rad for these) there is no inverse: NaN
+    k = np.array([-0.5, 0.0, 0.06, 0.0])
+    t = np.linspace(0.0, np.pi / 2, 1000001)
+    fold = t[np.argmax(1 - 1.5 * t**2 + 0.42 * t**6 <= 0)]  # d theta_d / d theta = 0
+    assert 0.9 < fold < 0.91
+    reach = fold * (1 - 0.5 * fold**2 + 0.06 * fold**6)
+    xu, _ = undistort_equidistant(np.array([0.9 * reach, 0.999 * reach, 1.001 * reach]), np.zeros(3), k)
+    assert np.isfinite(xu[:2]).all() and np.isnan(xu[2])
+    np.testing.assert_allclose(np.arctan(xu[:2]), [_smallest_theta(0.9 * reach, k), _smallest_theta(0.999 * reach, k)],
+                               atol=1e-7)
+
+
 def test_rectification_by_hand_and_round_trip():
     cam = simple_cam()
     # Raw pixel whose distorted radius is pi/4 (theta = pi/4) lands at undistorted radius tan = 1.
