@@ -14,8 +14,8 @@ and maps the solver's dense outputs back to the raw grid, where the events, MVSE
   the rectification rotates the camera, so a point's z differs between the two frames by up to about
   1 % on MVSEC), the inverse depth is divided by it, to the raw camera's z of ``depth_image_raw``;
 * the flow at ``p`` is the rectified flow at ``q`` through the inverse of the maps' Jacobian
-  ``J = dq / dp`` (central differences): a velocity ``dq/dt`` on the rectified grid is
-  ``dp/dt = J^-1 dq/dt`` on the raw one;
+  ``J = dq / dp`` (central differences; second-order one-sided ones at the border): a velocity ``dq/dt`` on
+  the rectified grid is ``dp/dt = J^-1 dq/dt`` on the raw one;
 * where ``q`` lies beyond the rectified image (18 % of the raw pixels of MVSEC's fisheye lenses, up to
   about 135 px beyond it on the left lens, 160 px on the right), the fields are those at the image's
   nearest point, except for the rotation's part of the flow, which is the rotation's own at ``q`` when the
@@ -128,8 +128,11 @@ class RawGrid:
         my = real_f64(self.map_y, "map_y")
         if mx.ndim != 2 or mx.shape != my.shape or min(mx.shape) < 2:  # (np.gradient's own error under 2)
             raise ValueError(f"map_x and map_y must both be (H, W), H, W >= 2, got {mx.shape} and {my.shape}")
-        a, b = np.gradient(mx, axis=1), np.gradient(mx, axis=0)  # dqx/dx, dqx/dy
-        c, d = np.gradient(my, axis=1), np.gradient(my, axis=0)  # dqy/dx, dqy/dy
+        # (second-order differences at the border too: numpy's default there is the one-sided first-order one,
+        # which put the flow of the image's outer rows and columns 1-2 % off on MVSEC's lenses)
+        edge = {"edge_order": 2} if min(mx.shape) >= 3 else {}
+        a, b = np.gradient(mx, axis=1, **edge), np.gradient(mx, axis=0, **edge)  # dqx/dx, dqx/dy
+        c, d = np.gradient(my, axis=1, **edge), np.gradient(my, axis=0, **edge)  # dqy/dx, dqy/dy
         det = a * d - b * c
         ok = np.isfinite(mx) & np.isfinite(my) & np.isfinite(det) & (np.abs(det) > 1e-9)
         inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)

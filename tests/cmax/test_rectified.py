@@ -423,3 +423,49 @@ def test_the_rectifying_wrappers_keep_the_warm_start(tmp_path, wrapper):
     # each chain's second window is handed its first's answer, each chain's first none
     np.testing.assert_array_equal(r.extras["seen_previous"][:, 0], [-1.0, 0.0, -1.0, 0.2])
     assert solver.warm_chain == 2
+
+
+def test_raw_flow_of_a_rigid_motion_is_the_projection_of_the_moving_points():
+    """The rigid flow of the rectified camera on a covering canvas, moved to the raw grid of MVSEC's left fisheye,
+    against the naive raw flow: each raw pixel's ray (undistorted, rotated by R) to a point at Z_rect = 3 m, moved
+    by the camera's motion over 10 us and projected back through the raw camera (R^T, distortion, K). The maps'
+    Jacobian at the image's outer rows and columns was numpy's one-sided first-order difference there: their
+    flow was up to 1.3 px/s off (of about 100 px/s), against 0.02 px/s inside."""
+    from scipy.spatial.transform import Rotation
+
+    from cmax.camera import PinholeCamera
+    from cmax.motion_models import rotation_basis, translation_basis
+    from cmax.rectified import RawGrid
+    from eval.calibration import (
+        MVSEC_INDOOR_FLYING_LEFT,
+        covering_canvas,
+        distort_equidistant,
+        rectification_maps,
+        undistort_equidistant,
+    )
+
+    cal = MVSEC_INDOOR_FLYING_LEFT
+    mx, my = rectification_maps(cal)
+    (ox, oy), canvas = covering_canvas((mx, my))
+    cam = PinholeCamera.from_calibration(cal)
+    cam = dataclasses.replace(cam, cx=cam.cx + ox, cy=cam.cy + oy, sensor_size=canvas)
+    w, v, depth = np.array([0.3, -0.5, 0.2]), np.array([0.4, 0.1, 0.8]), 3.0
+    yy, xx = np.mgrid[0:canvas[0], 0:canvas[1]].astype(np.float64)
+    (bu, bv), (au, av) = rotation_basis(cam, xx, yy), translation_basis(cam, xx, yy)
+    rect = np.stack([bu @ w + au @ v / depth, bv @ w + av @ v / depth]).reshape(2, *canvas)
+    raw = RawGrid(mx, my, offset=(ox, oy), canvas_size=canvas).flow(rect)
+    # the naive reference
+    dt, R = 1e-5, cal.rectification_matrix
+    fx, fy, cx, cy = cal.intrinsics
+    ys, xs = np.mgrid[0:mx.shape[0], 0:mx.shape[1]].astype(np.float64)
+    xn, yn = undistort_equidistant((xs - cx) / fx, (ys - cy) / fy, cal.distortion_coeffs)
+    ray = np.stack([xn, yn, np.ones_like(xn)], axis=-1) @ R.T
+    points = ray / ray[..., 2:] * depth
+    moved = points @ Rotation.from_rotvec(-w * dt).as_matrix().T - v * dt
+    in_raw = moved @ R  # (R^T X, row-wise)
+    xd, yd = distort_equidistant(in_raw[..., 0] / in_raw[..., 2], in_raw[..., 1] / in_raw[..., 2],
+                                 cal.distortion_coeffs)
+    want = np.stack([(fx * xd + cx - xs) / dt, (fy * yd + cy - ys) / dt])
+    assert np.median(np.hypot(*want)) > 50
+    err = np.hypot(*(raw - want))
+    assert err.max() < 0.1, (err.max(), np.unravel_index(err.argmax(), err.shape))
