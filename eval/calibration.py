@@ -532,14 +532,18 @@ def _lens(cal: CameraCalibration):
 
 def raw_to_rectified(cal: CameraCalibration, x, y) -> tuple[np.ndarray, np.ndarray]:
     """Rectified pixel coordinates of raw pixels (x, y): undistort (the calibration's model; NaN where it cannot
-    be inverted), rotate by R, project by P[:, :3]."""
+    be inverted), rotate by R, project by P[:, :3]. NaN where the rotated ray points at or behind the rectified
+    camera's image plane (z <= 0: a wide lens turned by R; projected, it landed on the opposite side of the
+    image, where :func:`rectified_to_raw` gives NaN)."""
     r, p = cal._require_rectification()
     fx, fy, cx, cy = cal.intrinsics
     xn, yn = _lens(cal)[1]((np.asarray(x, dtype=np.float64) - cx) / fx,
                            (np.asarray(y, dtype=np.float64) - cy) / fy, cal.distortion_coeffs)
-    ray = np.einsum("ij,j...->i...", p[:, :3] @ r, np.stack([xn, yn, np.ones_like(xn)]))
+    rotated = np.einsum("ij,j...->i...", r, np.stack([xn, yn, np.ones_like(xn)]))
+    ray = np.einsum("ij,j...->i...", p[:, :3], rotated)
     with np.errstate(invalid="ignore", divide="ignore"):
-        return ray[0] / ray[2], ray[1] / ray[2]
+        behind = ~(rotated[2] > 0)
+        return np.where(behind, np.nan, ray[0] / ray[2]), np.where(behind, np.nan, ray[1] / ray[2])
 
 
 def rectified_to_raw(cal: CameraCalibration, x, y) -> tuple[np.ndarray, np.ndarray]:
@@ -811,14 +815,23 @@ def computed_rectification_maps(cal: CameraCalibration, name: str = "the camera"
     """The forward maps of ``cal`` computed from its calibration (:func:`rectification_maps`: its distortion model,
     ``rectification_matrix`` and ``projection_matrix``), for a calibration folder without map files. A
     :class:`CalibrationError` naming ``name`` where a raw pixel gets no rectified point (its distortion cannot be
-    inverted there: coefficients that do not describe a lens over the whole sensor), as a map file holding NaN
-    is refused."""
+    inverted there: coefficients that do not describe a lens over the whole sensor; or the rectification_matrix
+    turns its ray behind the rectified camera), as a map file holding NaN is refused."""
     mx, my = rectification_maps(cal)
     bad = ~(np.isfinite(mx) & np.isfinite(my))
     if bad.any():
-        y, x = np.argwhere(bad)[0]
-        raise CalibrationError(f"{name}: the calibration's {cal.distortion_model} distortion cannot be inverted at "
-                               f"{int(bad.sum())} of its {bad.size} raw pixels (the first at x = {x}, y = {y}): no "
+        ys, xs = np.nonzero(bad)
+        fx, fy, cx, cy = cal.intrinsics
+        xn, yn = _lens(cal)[1]((xs - cx) / fx, (ys - cy) / fy, cal.distortion_coeffs)
+        lost = ~(np.isfinite(xn) & np.isfinite(yn))
+        if lost.any():
+            x, y = xs[lost][0], ys[lost][0]
+            raise CalibrationError(f"{name}: the calibration's {cal.distortion_model} distortion cannot be inverted "
+                                   f"at {int(lost.sum())} of its {bad.size} raw pixels (the first at x = {x}, "
+                                   f"y = {y}): no rectification maps can be computed from it")
+        raise CalibrationError(f"{name}: the calibration's rectification_matrix turns the ray of {int(bad.sum())} of "
+                               f"its {bad.size} raw pixels (the first at x = {xs[0]}, y = {ys[0]}) behind the "
+                               "rectified camera (a lens wider than the rectified image plane can hold): no "
                                "rectification maps can be computed from it")
     return mx, my
 

@@ -19,6 +19,7 @@ from eval.calibration import (
     CameraCalibration,
     StereoCalibration,
     calibration_maps,
+    computed_rectification_maps,
     covering_canvas,
     distort_equidistant,
     extrinsics_mismatch,
@@ -139,6 +140,32 @@ def test_rectification_by_hand_and_round_trip():
     assert mx[11, 7] == rx[0] and my[11, 7] == ry[0]
     with pytest.raises(CalibrationError, match="no rectification_matrix"):
         raw_to_rectified(MVSEC_OUTDOOR_DAY_LEFT, 1.0, 1.0)
+
+
+def test_a_ray_turned_behind_the_rectified_camera_has_no_rectified_point():
+    """A wide lens (k = 0: 100 px per radian off the axis) whose rectification turns it by 20 degrees: rays beyond
+    70 deg on the side it turns away point behind the rectified camera. Projected anyway, they landed on the other
+    side of the rectified image (theta = 74 deg at x = -1300, on the side of the rays 70-75 deg off the other way),
+    which rectified_to_raw maps to NaN, not back; computed maps took them as they were."""
+    from scipy.spatial.transform import Rotation
+
+    R = Rotation.from_rotvec([0.0, np.radians(20.0), 0.0]).as_matrix()
+    P = np.array([[100.0, 0, 130.0, 0], [0, 100.0, 20.0, 0], [0, 0, 1, 0]])
+    cal = CameraCalibration((100.0, 100.0, 130.0, 20.0), "equidistant", np.zeros(4), (261, 41), R, P)
+    theta = np.radians([-74.0, -60.0, 0.0, 30.0, 60.0, 69.0, 71.0, 74.0])
+    qx, qy = raw_to_rectified(cal, 130.0 + 100.0 * theta, np.full(theta.size, 20.0))
+    # naive: the ray (sin theta, 0, cos theta) turned by R, in front of the rectified camera or not
+    ray = np.stack([np.sin(theta), np.zeros_like(theta), np.cos(theta)]).T @ R.T
+    front = ray[:, 2] > 0
+    np.testing.assert_array_equal(front, theta < np.radians(70.0))
+    np.testing.assert_allclose(qx[front], 130.0 + 100.0 * ray[front, 0] / ray[front, 2], rtol=1e-12)
+    np.testing.assert_allclose(qy[front], 20.0)
+    assert np.isnan(qx[~front]).all() and np.isnan(qy[~front]).all()
+    bx, _ = rectified_to_raw(cal, qx[front], qy[front])
+    np.testing.assert_allclose(bx, 130.0 + 100.0 * theta[front], atol=1e-9)
+    with pytest.raises(CalibrationError, match=r"cam0: the calibration's rectification_matrix turns the ray of \d+ "
+                                               r"of its 10701 raw pixels \(the first at x = 2\d\d, y = 0\) behind"):
+        computed_rectification_maps(cal, "cam0")
 
 
 def test_mvsec_constants_and_stereo_geometry():
