@@ -547,14 +547,22 @@ def raw_to_rectified(cal: CameraCalibration, x, y) -> tuple[np.ndarray, np.ndarr
 
 
 def rectified_to_raw(cal: CameraCalibration, x, y) -> tuple[np.ndarray, np.ndarray]:
-    """Raw (distorted) pixel coordinates of rectified pixels (x, y): inverse of :func:`raw_to_rectified`."""
+    """Raw (distorted) pixel coordinates of rectified pixels (x, y): inverse of :func:`raw_to_rectified`. NaN
+    where the ray points behind the raw camera, or lies at or beyond the radius where the lens's distortion folds
+    back (the ray angle where ``theta_d(theta)`` stops increasing, equidistant; ``d(r a)/dr <= 0``, radtan): the
+    point the model gives there is one the lens sees as another ray, which :func:`raw_to_rectified` does not
+    take back to ``(x, y)``."""
     r, p = cal._require_rectification()
     x = np.asarray(x, dtype=np.float64)
     y = np.asarray(y, dtype=np.float64)
     ray = np.einsum("ij,j...->i...", r.T @ np.linalg.inv(p[:, :3]), np.stack([x, y, np.ones_like(x)]))
     with np.errstate(invalid="ignore", divide="ignore"):
         xn, yn = ray[0] / ray[2], ray[1] / ray[2]
-    behind = ray[2] <= 0
+        behind = ~(ray[2] > 0)
+        if cal.distortion_model == "equidistant":
+            behind |= ~(np.arctan(np.hypot(xn, yn)) < _equidistant_theta_max(cal.distortion_coeffs))
+        elif cal.distortion_model == "radtan":
+            behind |= ~(xn * xn + yn * yn < _radtan_fold_r2(_radtan_coeffs(cal.distortion_coeffs)))
     xd, yd = _lens(cal)[0](xn, yn, cal.distortion_coeffs)
     fx, fy, cx, cy = cal.intrinsics
     return np.where(behind, np.nan, fx * xd + cx), np.where(behind, np.nan, fy * yd + cy)

@@ -168,6 +168,28 @@ def test_a_ray_turned_behind_the_rectified_camera_has_no_rectified_point():
         computed_rectification_maps(cal, "cam0")
 
 
+@pytest.mark.parametrize("model, k, fold_px", [("radtan", [-0.5, 0.0, 0.0, 0.0], 100.0 / np.sqrt(1.5)),
+                                             ("equidistant", [-0.5, 0.0, 0.06, 0.0], 100.0 * np.tan(0.9069))])
+def test_rectified_to_raw_is_nan_beyond_the_lens_s_fold(model, k, fold_px):
+    """Beyond the radius where the distortion folds back (radtan: d(r a)/dr = 1 - 1.5 r^2 = 0; equidistant: theta =
+    0.907 rad for these), the model gives a raw point the lens sees as another ray: rectified_to_raw returned it
+    (radtan: the rectified x = 250 went to the raw x = 81, on the other side of the centre), and raw_to_rectified
+    did not take it back."""
+    P = np.array([[100.0, 0, 100.0, 0], [0, 100.0, 100.0, 0], [0, 0, 1, 0]])
+    cal = CameraCalibration((100.0, 100.0, 100.0, 100.0), model, k, (201, 201), np.eye(3), P)
+    xr = 100.0 + np.array([20.0, 50.0, 0.97 * fold_px, 1.03 * fold_px, 150.0])
+    bx, by = rectified_to_raw(cal, xr, np.full(xr.size, 100.0))
+    inside = xr - 100.0 < fold_px
+    assert np.isfinite(bx[inside]).all() and np.isnan(bx[~inside]).all() and np.isnan(by[~inside]).all()
+    qx, qy = raw_to_rectified(cal, bx[inside], by[inside])
+    np.testing.assert_allclose(qx, xr[inside], atol=1e-8)
+    np.testing.assert_allclose(qy, 100.0, atol=1e-8)
+    # MVSEC's lenses do not fold before 90 degrees: nothing in front of them is NaN
+    cal = MVSEC_INDOOR_FLYING_LEFT
+    bx, _ = rectified_to_raw(cal, np.array([-2000.0, 177.0, 3000.0]), np.array([126.0, -2000.0, 3000.0]))
+    assert np.isfinite(bx).all()
+
+
 def test_mvsec_constants_and_stereo_geometry():
     st = MVSEC_INDOOR_FLYING_STEREO
     assert st.baseline_m == pytest.approx(19.941771812941038 / 199.6530123165822)
