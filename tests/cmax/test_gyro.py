@@ -34,6 +34,47 @@ def test_mean_rate_of_constant_ramp_and_curved_signals():
     np.testing.assert_allclose(g(a, a), [np.interp(a, sparse, sig[:, i]) for i in range(3)], rtol=1e-12)
 
 
+def _trapezoid_mean(ts, rates, a, b):
+    """The naive reference: the samples' trapezoids clipped to [a, b] (each clipped end's rate interpolated on
+    its sample interval), summed interval by interval, over b - a."""
+    total = np.zeros(3)
+    for i in range(ts.size - 1):
+        lo, hi = max(ts[i], a), min(ts[i + 1], b)
+        if hi <= lo:
+            continue
+        f_lo, f_hi = (lo - ts[i]) / (ts[i + 1] - ts[i]), (hi - ts[i]) / (ts[i + 1] - ts[i])
+        r_lo = (1 - f_lo) * rates[i] + f_lo * rates[i + 1]
+        r_hi = (1 - f_hi) * rates[i] + f_hi * rates[i + 1]
+        total += 0.5 * (r_lo + r_hi) * (hi - lo)
+    return total / (b - a)
+
+
+@pytest.mark.parametrize("origin", [0.0, 1506117900.0])  # (MVSEC's imu_ts are ROS times of about 1.5e9 s)
+def test_mean_rate_against_a_naive_clipped_trapezoid(origin):
+    """Irregular samples (jittered 1 kHz, some intervals ten times longer), a rotation, a bias and a clock shift:
+    the window's mean rate is ``R (gyro - bias)`` integrated by the naive clipped trapezoids of the IMU's
+    samples over ``[t0 + shift, t1 + shift]``, for windows whose ends fall between samples, on samples, or
+    inside one interval, at a recording's start and end; a window the samples do not reach has none."""
+    rng = np.random.default_rng(3)
+    steps = rng.uniform(0.8e-3, 1.2e-3, 400)
+    steps[rng.choice(400, 8, replace=False)] *= 10
+    ts = origin + 5.0 + np.concatenate([[0.0], np.cumsum(steps)])
+    raw = np.cumsum(rng.normal(0.0, 0.05, (ts.size, 3)), axis=0) + [0.4, -0.2, 0.1]
+    R = Rotation.from_rotvec([0.3, -0.5, 0.2]).as_matrix()
+    bias, shift = np.array([0.01, -0.03, 0.02]), -0.0123
+    g = GyroRotation(raw, ts, rotation=R, bias=bias, time_shift_s=shift, max_gap_s=np.inf)
+    rates = (raw - bias) @ R.T
+    cam = ts - shift  # the samples' times on the camera's clock
+    windows = [(cam[0], cam[-1]), (cam[0], cam[7]), (cam[-9], cam[-1]), (cam[10], cam[11]),
+               (cam[20] + 1e-4, cam[20] + 3e-4), (cam[30], cam[30] + 4e-4)]
+    windows += [tuple(np.sort(rng.uniform(cam[0], cam[-1], 2))) for _ in range(40)]
+    tol = 1e-9 if origin == 0.0 else 2e-6  # (times near 1.5e9 s are 2.4e-7 s apart)
+    for t0, t1 in windows:
+        ref = _trapezoid_mean(ts, rates, t0 + shift, t1 + shift)
+        np.testing.assert_allclose(g(t0, t1), ref, rtol=0, atol=tol, err_msg=f"[{t0!r}, {t1!r}]")
+    assert g(cam[0] - 1e-3, cam[5]) is None and g(cam[-5], cam[-1] + 1e-3) is None
+
+
 def test_frame_bias_time_shift_and_coverage():
     ts = np.linspace(10.0, 11.0, 51)
     rate = np.array([0.3, -0.1, 0.05])
