@@ -1180,11 +1180,13 @@ def _no_gyro_message(solver, result) -> str:
 
 def _spans_text(gyro, t0s, t1s) -> str:
     """The IMU's samples' span and the windows' (``t0s``, ``t1s``), on the camera's clock, for a message saying
-    that the one covers none of the other."""
+    that the one covers none of the other: in microseconds, as ``cmax info`` prints a file's times (six
+    significant digits printed MVSEC's ROS times of about 1.5e9 s all as 1.50612e+09, samples and windows
+    alike, however far apart)."""
     a, b = float(gyro.ts[0]) - gyro.time_shift_s, float(gyro.ts[-1]) - gyro.time_shift_s
     shift = f" with timeshift_cam_imu {gyro.time_shift_s:g} s" if gyro.time_shift_s else ""
-    return (f"the samples span {a:.6g} to {b:.6g} s{shift}, the windows {float(np.min(t0s)):.6g} to "
-            f"{float(np.max(t1s)):.6g} s (an IMU on another clock, or times in other units?)")
+    return (f"the samples span {a:.6f} to {b:.6f} s{shift}, the windows {float(np.min(t0s)):.6f} to "
+            f"{float(np.max(t1s)):.6f} s (an IMU on another clock, or times in other units?)")
 
 
 def _print_contrast(source, result) -> None:

@@ -976,8 +976,8 @@ def test_gyro_that_covers_no_window_fails_the_run(sim, tmp_path, capsys):
     line = err.strip().splitlines()[-1]
     assert line.startswith(f"cmax: error: --gyro: the IMU's samples cover none of the windows ({len(res)} of "
                            f"{len(res)} flagged no_gyro"), err
-    assert (f"flagged no_gyro): the samples span 2000 to 2000.3 s, the windows {res.t0_s.min():.6g} to "
-            f"{res.t1_s.max():.6g} s (an IMU on another clock") in line and f"the flagged windows are in {out}" in line
+    assert (f"flagged no_gyro): the samples span 2000.000000 to 2000.300000 s, the windows {res.t0_s.min():.6f} to "
+            f"{res.t1_s.max():.6f} s (an IMU on another clock") in line and f"the flagged windows are in {out}" in line
     # windows flagged for their events (before the gyro is asked) do not count as covered
     rc, _, err = cli(capsys, "solve", data, "--out", tmp_path / "few.h5", "--method", "egomotion", "--calib",
                      sim["calib_dir"], "--no-progress", "--frame-step", 6, "--gyro", "--set", "min_events=100000000")
@@ -989,10 +989,25 @@ def test_gyro_that_covers_no_window_fails_the_run(sim, tmp_path, capsys):
                      "--no-progress", "--frame-step", 6, "--gyro", "--gyro-bias", "auto")
     line = err.strip().splitlines()[-1]
     assert rc == 2 and line == (f"cmax: error: --gyro-bias auto: the IMU's samples cover none of the {len(res)} "
-                                f"windows it would solve without the gyro: the samples span 2000 to 2000.3 s, the "
-                                f"windows {res.t0_s.min():.6g} to {res.t1_s.max():.6g} s (an IMU on another clock, "
-                                "or times in other units?)"), err
+                                f"windows it would solve without the gyro: the samples span 2000.000000 to "
+                                f"2000.300000 s, the windows {res.t0_s.min():.6f} to {res.t1_s.max():.6f} s (an IMU "
+                                "on another clock, or times in other units?)"), err
     assert not out.exists() and not (tmp_path / "auto.h5.parts").exists()
+
+
+def test_the_spans_of_an_imu_that_covers_no_window_are_told_apart_at_ros_times():
+    """MVSEC's times are ROS times of about 1.5e9 s: the message of an IMU that covers none of the windows
+    printed both spans with six significant digits, all four ends as 1.50612e+09 (the IMU 100 s before the
+    windows read as the same span); now to the microsecond, as cmax info prints a file's times."""
+    from cmax.gyro import GyroRotation
+    from scripts.cli import _spans_text
+
+    t = 1506117900.0
+    gyro = GyroRotation(np.zeros((100, 3)), t + np.arange(100) / 1000.0, time_shift_s=0.25)
+    text = _spans_text(gyro, [t + 100.5, t + 100.6], [t + 100.55, t + 100.65])
+    assert text.startswith("the samples span 1506117899.750000 to 1506117899.849000 s with timeshift_cam_imu "
+                           "0.25 s, the windows 1506118000.500000 to 1506118000.650000 s (an IMU on another "
+                           "clock"), text
 
 
 def test_the_event_camera_datasets_layout_events_txt_and_calib_txt(sim, tmp_path, capsys):
