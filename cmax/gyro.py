@@ -32,6 +32,7 @@ import numpy as np
 
 from ._text import read_timed_rows
 from .events import _number
+from .se3 import ROTATION_TOL, rotation_defects
 
 __all__ = ["GyroError", "GyroRotation", "MAX_GAP_S", "NO_GYRO", "estimate_bias", "read_imu_txt", "still_start"]
 
@@ -81,10 +82,13 @@ class GyroRotation:
             raise GyroError(f"ts: times must increase strictly (ts[{i}] = {float(t[i])!r}, ts[{i + 1}] = "
                             f"{float(t[i + 1])!r})")
         R = np.eye(3) if rotation is None else np.asarray(rotation, dtype=np.float64)
-        if R.shape != (3, 3) or not np.all(np.isfinite(R)) or not np.allclose(R.T @ R, np.eye(3), atol=1e-6) \
+        # (the one measure of cmax.se3 and the metrics: np.allclose(R^T R, I, atol=1e-6) refused a T_cam_imu or
+        # rectification_matrix written with six decimals, up to 1.6e-6 off, which the rest of cmax takes)
+        if R.shape != (3, 3) or not np.all(np.isfinite(R)) or not rotation_defects(R)[0] <= ROTATION_TOL \
                 or not np.linalg.det(R) > 0:
             got = R.tolist() if R.size == 9 else R.shape
-            raise GyroError(f"rotation: expected a (3, 3) rotation matrix, got {got}")
+            raise GyroError(f"rotation: expected a (3, 3) rotation matrix (R^T R = I within {ROTATION_TOL:g}, det R "
+                            f"= +1), got {got}")
         b = np.zeros(3) if bias is None else np.asarray(bias, dtype=np.float64)
         if b.shape != (3,) or not np.all(np.isfinite(b)):
             raise GyroError(f"bias: expected three finite rad/s values, got {bias!r}")

@@ -144,6 +144,13 @@ def test_bad_samples_and_settings():
         GyroRotation(ok, ts, rotation=2 * np.eye(3))
     with pytest.raises(GyroError, match="rotation: expected a"):
         GyroRotation(ok, ts, rotation=np.diag([1.0, 1.0, -1.0]))
+    # a rotation written with six decimals (a camchain's T_cam_imu, a rectification_matrix) is one, as cmax.se3's
+    # checks take it (np.allclose(R^T R, I, atol=1e-6) refused this one, 1.05e-6 off); a sheared one is not
+    six = np.round(Rotation.random(random_state=5).as_matrix(), 6)
+    assert 1e-6 < np.abs(six.T @ six - np.eye(3)).max() < 1e-5
+    np.testing.assert_array_equal(GyroRotation(ok, ts, rotation=six).rotation, six)
+    with pytest.raises(GyroError, match=r"rotation: expected a \(3, 3\) rotation matrix \(R\^T R = I within 1e-05"):
+        GyroRotation(ok, ts, rotation=np.eye(3) + [[0.0, 1e-4, 0.0], [0.0] * 3, [0.0] * 3])
     with pytest.raises(GyroError, match="bias: expected three finite"):
         GyroRotation(ok, ts, bias=[0.0, 1.0])
     with pytest.raises(GyroError, match="time_shift_s must be finite"):
