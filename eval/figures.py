@@ -417,6 +417,14 @@ def _legend_above(ax, handles) -> None:
               ncol=2, frameon=False, borderaxespad=0.2)
 
 
+def _from_zero(ax, values: np.ndarray) -> None:
+    """The y axis from 0 to 8 % above the largest finite value (1 where there is none): with the bottom alone set,
+    a constant series (a drive's GT translation per window) kept no margin above it and was drawn on the frame."""
+    finite = values[np.isfinite(values)]
+    top = float(finite.max()) if finite.size else 0.0
+    ax.set_ylim(0.0, 1.08 * top if top > 0 else 1.0)
+
+
 def save_egomotion_errors_figure(path: str | os.PathLike, t_s, arpe_deg, arre_rad, gt_translation_m,
                                  gt_rotation_rad, title: str | None = None) -> Path:
     """PNG of each window's egomotion errors over the sequence, above the GT motion they were measured on.
@@ -447,23 +455,23 @@ def save_egomotion_errors_figure(path: str | os.PathLike, t_s, arpe_deg, arre_ra
                   label=f"ARPE (mean {np.mean(arpe[scored]):.2f}, median {np.median(arpe[scored]):.2f} deg)")
         ax_e.axhline(np.mean(arpe[scored]), color="tab:red", ls="--", lw=0.8)
     ax_e.set_ylabel("translation direction error [deg]", color="tab:red", fontsize=8)
-    ax_e.set_ylim(bottom=0.0)
+    _from_zero(ax_e, arpe)
     ax_r = ax_e.twinx()
     ax_r.plot(t, arre, "s-", color="tab:blue", ms=3, lw=1.0,
               label=f"ARRE (mean {np.mean(arre):.3f}, median {np.median(arre):.3f} deg)")
     ax_r.axhline(np.mean(arre), color="tab:blue", ls="--", lw=0.8)
     ax_r.set_ylabel("rotation error [deg]", color="tab:blue", fontsize=8)
-    ax_r.set_ylim(bottom=0.0)
+    _from_zero(ax_r, arre)
     handles = ax_e.get_legend_handles_labels()[0] + ax_r.get_legend_handles_labels()[0]
     _legend_above(ax_e, handles)
     ax_e.grid(alpha=0.3)
     ax_m.plot(t, step_cm, "o-", color="k", ms=3, lw=1.0, label="GT translation per window [cm]")
     ax_m.set_ylabel("GT translation [cm]", fontsize=8)
-    ax_m.set_ylim(bottom=0.0)
+    _from_zero(ax_m, step_cm)
     ax_g = ax_m.twinx()
     ax_g.plot(t, rot, "s--", color="tab:gray", ms=3, lw=1.0, label="GT rotation per window [deg]")
     ax_g.set_ylabel("GT rotation [deg]", fontsize=8)
-    ax_g.set_ylim(bottom=0.0)
+    _from_zero(ax_g, rot)
     handles = ax_m.get_legend_handles_labels()[0] + ax_g.get_legend_handles_labels()[0]
     _legend_above(ax_m, handles)
     ax_m.set_xlabel("time [s]")

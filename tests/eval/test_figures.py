@@ -552,14 +552,17 @@ def test_flow_panels_of_one_scale_name_their_full_saturation(tmp_path, monkeypat
 def test_egomotion_errors_legends_cover_no_curve(tmp_path, monkeypatch):
     """Each panel's legend names its own and its twin's curves; ``loc="best"`` avoided only its own axes' lines
     and was drawn over the twin's (here a constant rotation error at the top of its range): the legends sit
-    above the panels, clear of every curve."""
+    above the panels, clear of every curve. Each y axis runs from 0 to a margin above its largest value (a constant
+    GT translation was drawn on the frame's top edge)."""
     import eval.figures as figmod
 
     boxes = {}
+    spied = []
     real = figmod.save_figure_png
 
     def spy(fig, path, dpi=110):
         fig.canvas.draw()
+        spied.extend(fig.axes)
         for ax in fig.axes:
             if ax.get_legend() is not None:
                 boxes[ax.get_ylabel()] = (ax.get_legend().get_window_extent(), ax.get_window_extent(),
@@ -571,6 +574,11 @@ def test_egomotion_errors_legends_cover_no_curve(tmp_path, monkeypatch):
     save_egomotion_errors_figure(tmp_path / "e.png", t, np.linspace(0.0, 10.0, 20), np.full(20, 0.005),
                                  np.full(20, 1.0), np.linspace(0.001, 0.004, 20), title="toy")
     assert sorted(boxes) == ["GT translation [cm]", "translation direction error [deg]"]
+    # every axis from 0 with room above its largest value: the constant 100 cm per window was drawn on the frame
+    tops = {ax.get_ylabel(): ax.get_ylim() for ax in spied}
+    assert tops["GT translation [cm]"] == pytest.approx((0.0, 108.0))
+    assert tops["rotation error [deg]"] == pytest.approx((0.0, 1.08 * np.degrees(0.005)))
+    assert tops["translation direction error [deg]"] == pytest.approx((0.0, 10.8))
     for legend, axes, entries in boxes.values():
         assert entries == 2  # (the axes' curve and its twin's)
         assert legend.y0 >= axes.y1 - 1.0  # above the panel (inside it, at the top left, before)
