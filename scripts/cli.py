@@ -2093,7 +2093,8 @@ def _add_evaluate_dsec_flow(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default=None, metavar="SCORES.json", help="also write the scores (per window too) as JSON")
     p.add_argument("--figures", default=None, metavar="DIR",
                    help="also draw windows spread over the sequence in DIR (GT, prediction, endpoint error)")
-    p.add_argument("--figure-count", type=int, default=6, metavar="N", help="windows drawn with --figures (default 6)")
+    p.add_argument("--figure-count", type=int, default=None, metavar="N",
+                   help="windows drawn with --figures (default 6)")
     p.add_argument("--sequence", default=None, metavar="NAME",
                    help="the sequence's name in the scores and cmax tables (default: the GT's sequence folder, "
                         "train_optical_flow/<NAME>/flow or <NAME>/events/left/flow)")
@@ -2105,12 +2106,15 @@ def _run_evaluate_dsec_flow(args) -> int:
 
     _out_file(args.out, example="scores.json")
     _out_folder(args.figures, "--figures")
-    if args.figure_count < 0:
-        raise CliError(f"--figure-count must be >= 0, got {args.figure_count}")
+    if args.figure_count is not None and args.figures is None:  # (no figure was drawn, silently)
+        raise CliError(f"--figure-count {args.figure_count} needs --figures DIR (the folder the windows are drawn in)")
+    figure_count = 6 if args.figure_count is None else args.figure_count
+    if figure_count < 0:
+        raise CliError(f"--figure-count must be >= 0, got {figure_count}")
     _refuse_existing([args.out] if args.out else [], args.overwrite, "evaluate-dsec-flow")
     try:
         m = evaluate_dsec_flow(args.pred, args.gt, args.out, ok_only=args.ok_only, figures_dir=args.figures,
-                               figure_count=args.figure_count, sequence=args.sequence)
+                               figure_count=figure_count, sequence=args.sequence)
     except DsecFlowError as exc:
         raise CliError(str(exc)) from exc
     print(f"cmax evaluate-dsec-flow: {args.pred} on {args.gt}: {m['n_scored']} of {m['n_gt_windows']} GT windows "

@@ -111,3 +111,19 @@ def test_windows_option_on_an_npz_and_refusals(seq, tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         _solve(capsys, npz, "--windows", stamps, "--window-ms", "30", "--out", tmp_path / "g.h5")
     assert exc.value.code == 2 and "not allowed with argument --windows" in capsys.readouterr().err
+
+
+def test_figure_count_without_figures_is_refused(tmp_path, capsys):
+    """``--figure-count N`` draws N windows into ``--figures DIR``; without that folder no figure was drawn and
+    nothing said so. Refused before any file is read (these need not exist); with ``--figures`` it is taken."""
+    args = ["evaluate-dsec-flow", "--pred", str(tmp_path / "r.h5"), "--gt", str(tmp_path / "flow"), "--out",
+            str(tmp_path / "s.json")]
+    assert main([*args, "--figure-count", "3"]) == 2
+    err = capsys.readouterr().err
+    assert "cmax: error: --figure-count 3 needs --figures DIR (the folder the windows are drawn in)" in err, err
+    assert main([*args, "--figure-count", "3", "--figures", str(tmp_path / "figs")]) == 2
+    err = capsys.readouterr().err
+    assert "needs --figures" not in err and "no forward_timestamps.txt" in err, err  # (past the options: the GT)
+    assert main([*args, "--figure-count", "-1", "--figures", str(tmp_path / "figs")]) == 2
+    assert "--figure-count must be >= 0, got -1" in capsys.readouterr().err
+    assert not (tmp_path / "s.json").exists() and not (tmp_path / "figs").exists()
