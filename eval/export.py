@@ -65,9 +65,12 @@ def export_ecd(data_path, out_dir, gt_path=None, calib=None, camera: str = "left
     from cmax.events import EventsError
 
     out = Path(out_dir)
+    if gt_path is not None and camera != "left":  # (groundtruth.txt was left out, silently)
+        raise ExportError("--gt: the GT file's poses are the left camera's (davis/left/pose), so groundtruth.txt "
+                          "is written for --camera left only; drop --gt for the right camera's folder")
     # (the calibration and the poses checked before anything is written)
     line = None if calib is None else _calib_txt_line(calib, camera)
-    poses = _tum_rows(gt_path) if gt_path is not None and camera == "left" else None
+    poses = _tum_rows(gt_path) if gt_path is not None else None
     out.mkdir(parents=True, exist_ok=True)
     written = []
     with MvsecData(data_path, camera) as data:

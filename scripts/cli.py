@@ -2172,9 +2172,9 @@ def _add_convert(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, metavar="OUT",
                    help="ecd: the folder to write; dsec: the events.h5 (or a folder to write it in)")
     p.add_argument("--gt", default=None, metavar="GT",
-                   help="ecd: the *_gt.hdf5 whose poses become groundtruth.txt; dsec (with --calib, a camera "
-                        "without distortion): its flow_dist becomes DSEC's flow GT, flow/forward/NNNNNN.png and "
-                        "flow/forward_timestamps.txt beside the events.h5")
+                   help="ecd: the *_gt.hdf5 whose poses become groundtruth.txt (the left camera's); dsec (with "
+                        "--calib, a camera without distortion): its flow_dist becomes DSEC's flow GT, "
+                        "flow/forward/NNNNNN.png and flow/forward_timestamps.txt beside the events.h5")
     p.add_argument("--calib", default=None, metavar="DIR_or_YAML",
                    help="ecd: the calibration whose camera becomes calib.txt (radtan or no distortion); dsec: whose "
                         "rectification maps become rectify_map.h5 beside the events.h5")

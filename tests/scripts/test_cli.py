@@ -897,3 +897,23 @@ def test_progress_bars_only_on_a_terminal(tmp_path, capsys, monkeypatch):
     assert main(["solve", str(npz), "--out", str(tmp_path / "f.h5"), "--window-ms", "30"]) == 0
     err = capsys.readouterr().err
     assert "CMAX_PROGRESS='maybe' is not 1 or 0" in err and "%|" not in err
+
+
+def test_convert_to_ecd_of_the_right_camera_refuses_the_gt_poses(tmp_path, capsys):
+    """``cmax convert --to ecd --camera right --gt GT`` wrote the right camera's folder without groundtruth.txt and
+    said nothing of it (the GT file's poses are the left camera's); now refused before anything is written, as
+    ``--to dsec`` refuses the right camera's flow GT. The left camera's folder gets its poses."""
+    from eval.simulator import simulate
+
+    sim = simulate("rotation", tmp_path / "sim", duration_s=0.1, seed=0, progress=False, camera_scale=0.25)
+    out = tmp_path / "ecd"
+    rc = main(["convert", str(sim["data"]), "--to", "ecd", "--out", str(out), "--gt", str(sim["gt"]), "--camera",
+               "right"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "--gt: the GT file's poses are the left camera's (davis/left/pose)" in err, err
+    assert not out.exists()
+    assert main(["convert", str(sim["data"]), "--to", "ecd", "--out", str(out), "--camera", "right"]) == 0
+    assert not (out / "groundtruth.txt").exists()
+    assert main(["convert", str(sim["data"]), "--to", "ecd", "--out", str(tmp_path / "left"), "--gt",
+                 str(sim["gt"])]) == 0
+    assert (tmp_path / "left" / "groundtruth.txt").is_file()
