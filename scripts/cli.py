@@ -212,7 +212,7 @@ def _add_solve(p: argparse.ArgumentParser) -> None:
                         "and keep the lower objective (1.6-1.8 times the time); windows in chains of L (default "
                         "16), the first of each cold, so --jobs and --resume give the same answers "
                         "(EgomotionConfig.warm_chain); default off")
-    p.add_argument("--stereo-depth", choices=DEPTH_METHODS, default="matching",
+    p.add_argument("--stereo-depth", choices=DEPTH_METHODS, default=None,  # (None: matching; given, it is checked)
                    help="stereo-egomotion: matching (default: dense disparity by matching the left and right "
                         "motion-compensated event images) or scale (one speed, then a per-patch factor, on the "
                         "monocular depth)")
@@ -479,7 +479,7 @@ def _egomotion_solver(args, source, config=None):
                 extra["match_radius"], extra["match_shift_window"] = MATCH_WINDOWS[args.stereo_match_window]
             if args.stereo_depth_sampling is not None:
                 extra["refine_depth_sampling"] = args.stereo_depth_sampling
-            solver = StereoEgomotionSolver(cam, right_cam, right, config, depth_method=args.stereo_depth,
+            solver = StereoEgomotionSolver(cam, right_cam, right, config, depth_method=args.stereo_depth or "matching",
                                            rotation_source=gyro, **extra)
             attrs["stereo"] = solver.settings()
             attrs["linear_velocity_unit"] = "m/s"
@@ -835,19 +835,19 @@ def _check_solve_args(args) -> None:
     if args.smooth_refine:
         if args.smooth_velocity is None:
             raise CliError("--smooth-refine needs --smooth-velocity SIGMA_S (the mean it starts from)")
-        if args.method != "stereo-egomotion" or args.stereo_depth != "matching":
+        if args.method != "stereo-egomotion" or args.stereo_depth not in (None, "matching"):
             raise CliError("--smooth-refine applies to --method stereo-egomotion --stereo-depth matching (the "
                            "monocular velocities are directions only)")
         if args.rectify or args.flicker_filter:
             raise CliError("--smooth-refine does not combine with " + ("--rectify" if args.rectify else
                                                                        "--flicker-filter"))
-    if args.stereo_depth != "matching" and args.method != "stereo-egomotion":
+    if args.stereo_depth is not None and args.method != "stereo-egomotion":  # (matching too, the default's name)
         raise CliError("--stereo-depth applies to --method stereo-egomotion")
     for given, flag in ((args.stereo_right_weight is not None, "--stereo-right-weight"),
                         (args.no_static_depth, "--no-static-depth"),
                         (args.stereo_match_window is not None, "--stereo-match-window"),
                         (args.stereo_depth_sampling is not None, "--stereo-depth-sampling")):
-        if given and (args.method != "stereo-egomotion" or args.stereo_depth != "matching"):
+        if given and (args.method != "stereo-egomotion" or args.stereo_depth not in (None, "matching")):
             raise CliError(f"{flag} applies to --method stereo-egomotion --stereo-depth matching")
     if args.stereo_max_offset_ms is not None:
         if args.method != "stereo-egomotion":

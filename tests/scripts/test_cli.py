@@ -917,3 +917,27 @@ def test_convert_to_ecd_of_the_right_camera_refuses_the_gt_poses(tmp_path, capsy
     assert main(["convert", str(sim["data"]), "--to", "ecd", "--out", str(tmp_path / "left"), "--gt",
                  str(sim["gt"])]) == 0
     assert (tmp_path / "left" / "groundtruth.txt").is_file()
+
+
+@pytest.mark.parametrize("method", ["patch", "rotation", "egomotion"])
+def test_stereo_depth_matching_without_the_stereo_method_is_refused(tmp_path, capsys, method):
+    """``--stereo-depth matching``, the default's name, was taken silently by every method (only ``scale`` was
+    refused), so ``--method egomotion --stereo-depth matching`` solved the monocular method as if no option had been
+    given. Both values are refused without ``--method stereo-egomotion`` now (before the input is read), and taken
+    with it."""
+    from scripts.cli import _check_solve_args, build_parser
+
+    calib = [] if method == "patch" else ["--calib", tmp_path / "calib"]
+    for depth in ("matching", "scale"):
+        rc, _, err = _run(capsys, tmp_path / "e.npz", "--out", tmp_path / "r.h5", "--method", method, *calib,
+                          "--stereo-depth", depth)
+        assert rc == 2 and "cmax: error: --stereo-depth applies to --method stereo-egomotion" in err, err
+    for depth in (["--stereo-depth", "matching"], [], ["--stereo-depth", "scale"]):
+        args = build_parser().parse_args(["solve", "x_data.hdf5", "--out", str(tmp_path / "r.h5"), "--method",
+                                          "stereo-egomotion", "--calib", "c", *depth])
+        _check_solve_args(args)  # (no error)
+    # the options of the matching depth take --stereo-depth matching as they take the default
+    args = build_parser().parse_args(["solve", "x_data.hdf5", "--out", str(tmp_path / "r.h5"), "--method",
+                                      "stereo-egomotion", "--calib", "c", "--stereo-depth", "matching",
+                                      "--no-static-depth", "--smooth-velocity", "0.2", "--smooth-refine"])
+    _check_solve_args(args)
