@@ -127,3 +127,26 @@ def test_figure_count_without_figures_is_refused(tmp_path, capsys):
     assert main([*args, "--figure-count", "-1", "--figures", str(tmp_path / "figs")]) == 2
     assert "--figure-count must be >= 0, got -1" in capsys.readouterr().err
     assert not (tmp_path / "s.json").exists() and not (tmp_path / "figs").exists()
+
+
+@pytest.mark.parametrize("option", [["--published"], ["--sequences", "zurich_city_11_a"]])
+def test_tables_of_dsec_scores_only_refuse_the_mvsec_tables_options(tmp_path, capsys, option):
+    """``cmax tables`` of folders holding only DSEC score files printed their table and dropped ``--published`` (the
+    paper's MVSEC rows) and ``--sequences`` (the MVSEC tables' columns) without a word; now refused, naming the
+    option. Without them the DSEC table is printed."""
+    import json
+
+    from eval.tables import DSEC_FLOW_PROTOCOL
+
+    pooled = {"epe_px": 1.0, "1pe_percent": 20.0, "2pe_percent": 10.0, "3pe_percent": 5.0, "ae_deg": 3.0}
+    scores = tmp_path / "scores" / "a.json"
+    scores.parent.mkdir()
+    scores.write_text(json.dumps({"protocol": DSEC_FLOW_PROTOCOL, "method": "patch_flow",
+                                  "sequence": "zurich_city_11_a", "pooled": pooled, "window_mean": pooled,
+                                  "n_scored": 3, "n_gt_windows": 3}))
+    assert main(["tables", str(scores.parent), *option]) == 2
+    out, err = capsys.readouterr()
+    assert f"cmax: error: {option[0]} applies to the MVSEC tables" in err and "only DSEC score files" in err, err
+    assert not out
+    assert main(["tables", str(scores.parent)]) == 0
+    assert "zurich_city_11_a" in capsys.readouterr().out
