@@ -25,14 +25,18 @@ __all__ = ["save_comparison_figure"]
 
 
 def save_comparison_figure(path: str | os.PathLike, data_path, gt_path, results: Mapping[str, str | os.PathLike], *,
-                           window: int | None = None, title: str | None = None, camera: str = "left") -> Path:
+                           window: int | None = None, title: str | None = None, camera: str = "left",
+                           section: tuple[float, float] | None = None) -> Path:
     """PNG comparing ``results`` (``{method label: result file}``, files of the same windows) on one window.
 
     Args:
         path: the PNG (written atomically). data_path, gt_path: the sequence's MVSEC files.
         window: the window index (default: the middle window that every result solved, status ``ok``,
-            and the GT covers).
+            and the GT covers, and, given ``section``, that lies inside it).
         title: figure title. camera: the events' camera.
+        section: ``(t_start, t_end)`` in seconds, an evaluated section
+            (:func:`eval.protocols.section_time_range`): the default window is one that ``cmax evaluate``
+            scores, ``t_start <= t0`` and ``t1 <= t_end``.
 
     Raises:
         FigureError: no results, results with different windows, or no window to draw.
@@ -51,10 +55,15 @@ def save_comparison_figure(path: str | os.PathLike, data_path, gt_path, results:
         for r in loaded.values():
             ok &= np.asarray([s == "ok" for s in r.status])
         ok &= (first.t0_s >= ts[0]) & (first.t1_s <= ts[-1])
+        inside = ""
+        if section is not None:
+            s0, s1 = (float(t) for t in section)
+            ok &= (first.t0_s >= s0) & (first.t1_s <= s1)
+            inside = f" inside the evaluated section [{s0:.3f}, {s1:.3f}] s"
         candidates = np.flatnonzero(ok)
         if window is None:
             if candidates.size == 0:
-                raise FigureError("no window solved by every method and covered by the GT")
+                raise FigureError(f"no window solved by every method and covered by the GT{inside}")
             window = int(candidates[candidates.size // 2])
         k = int(window)
         if not 0 <= k < len(first):

@@ -179,7 +179,8 @@ def _cached_sequence(seq: DemoSequence, cache: Path, progress: bool) -> dict:
 
 def _sequence_problem(name: str, paths: dict, all_windows: bool) -> str | None:
     """Why a sequence's files cannot give a table row (unreadable data or GT, or an evaluated section
-    outside its events), checked before anything is solved; None when they can."""
+    outside its events), checked before anything is solved; None when they can. Records the evaluated
+    section as ``paths["section"]`` (``(t_start, t_end)`` s; None with ``all_windows``)."""
     import numpy as np
 
     from cmax.mvsec import MvsecData
@@ -199,6 +200,7 @@ def _sequence_problem(name: str, paths: dict, all_windows: bool) -> str | None:
                 absent.append(("davis/left/depth_image_raw or depth_image_rect", "depth"))
     except (OSError, ValueError) as exc:  # the readers' format errors are ValueErrors naming file and key
         return str(exc)
+    paths["section"] = None
     if not (all_windows or name not in EVALUATED_SECTIONS):
         hint = "cmax demo --all-windows scores every window instead"
         try:
@@ -208,6 +210,7 @@ def _sequence_problem(name: str, paths: dict, all_windows: bool) -> str | None:
         if not (t0 < last and t1 > first):
             return (f"its evaluated section, [{t0:.3f}, {t1:.3f}] s, lies outside its events, [{first:.3f}, "
                     f"{last:.3f}] s; {hint}")
+        paths["section"] = (t0, t1)
     for key, table in absent:  # a sequence that is scored, without some of the tables
         _say(f"cmax demo: note: {paths['gt']}: no {key}, so {name} has no row in the {table} table")
     return None
@@ -401,7 +404,8 @@ def _tables(out: Path, names: list[str], note: str | None = None) -> str:
 
 
 def _comparison_figures(out: Path, name: str, paths: dict, results: dict) -> list[Path]:
-    """One figure per dt: events, GT and each method's flow on the sequence's middle evaluated window."""
+    """One figure per dt: events, GT and each method's flow on the sequence's middle evaluated window (of its
+    evaluated section, ``paths["section"]``, where it has one)."""
     from eval.figures_compare import save_comparison_figure
 
     written = []
@@ -411,7 +415,8 @@ def _comparison_figures(out: Path, name: str, paths: dict, results: dict) -> lis
             continue
         path = out / "figures" / f"{name}_dt{dt}_comparison.png"
         written.append(save_comparison_figure(path, paths["data"], paths["gt"], preds,
-                                              title=f"{name}, dt = {dt} frame{'s' if dt > 1 else ''}"))
+                                              title=f"{name}, dt = {dt} frame{'s' if dt > 1 else ''}",
+                                              section=paths.get("section")))
     return written
 
 

@@ -65,3 +65,35 @@ def test_the_gt_panel_draws_pixels_without_gt_grey(seq, tmp_path, monkeypatch):
     assert captured["axes"][1].get_title() == f"ground truth (grey: no GT)\nfull saturation at {scale:.3g} px"
     assert captured["axes"][2].get_title().endswith(f"\nfull saturation at {scale:.3g} px")
     assert np.all(np.asarray(captured["axes"][2].images[0].get_array())[has] == 255)  # zero flow: white
+
+
+def test_the_default_window_lies_inside_a_given_section(seq, tmp_path, monkeypatch):
+    """Given an evaluated section, the default window is the middle one of those ``cmax evaluate`` scores
+    there (the demo's figure of real MVSEC drew the middle of the whole recording, outside the section)."""
+    import eval.figures_compare as compare
+    from eval.figures import FigureError
+
+    titles = []
+    real = compare.save_figure_png
+
+    def spy(fig, path, dpi=110):
+        titles.append(fig._suptitle.get_text())
+        return real(fig, path, dpi)
+
+    monkeypatch.setattr(compare, "save_figure_png", spy)
+    result, windows = _zero_flow_result(seq, tmp_path / "zero.h5")
+    with MvsecGT(seq["gt"]) as gt_file:
+        ts = np.asarray(gt_file.flow_dist_ts)
+    covered = [k for k, (t0, t1, _, _) in enumerate(windows) if t0 >= ts[0] and t1 <= ts[-1]]
+    assert len(covered) >= 6
+    inside = covered[-3:]  # a section holding the last three windows the GT covers
+    section = (windows[inside[0]][0], windows[inside[-1]][1])
+    compare.save_comparison_figure(tmp_path / "a.png", seq["data"], seq["gt"], {"zero": result})
+    compare.save_comparison_figure(tmp_path / "b.png", seq["data"], seq["gt"], {"zero": result}, section=section)
+    k = covered[len(covered) // 2]
+    assert k not in inside and titles[0].startswith(f"window {k}: ")
+    t0, t1 = windows[inside[1]][:2]
+    assert titles[1] == f"window {inside[1]}: {t0:.3f}-{t1:.3f} s"
+    with pytest.raises(FigureError, match=r"covered by the GT inside the evaluated section \[5000\.000, 5001\.000\]"):
+        compare.save_comparison_figure(tmp_path / "c.png", seq["data"], seq["gt"], {"zero": result},
+                                       section=(5000.0, 5001.0))

@@ -4,12 +4,15 @@ input."""
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import shutil
 
 import h5py
 import pytest
 
+from eval.protocols import EVALUATED_SECTIONS, EvaluatedSection
 from eval.simulator import simulate
 from learned.train import TrainConfig, train
 from scripts.cli import main
@@ -198,6 +201,60 @@ def test_demo_on_a_folder_laid_out_like_mvsec(checkpoint, tmp_path, capsys):
     with pytest.raises(DemoError, match=r"indoor_flying1 \(.*indoor_flying1_gt.hdf5"):
         run_demo(tmp_path / "o5", mvsec=root, checkpoint=checkpoint, progress=False, all_windows=True)
     assert not (tmp_path / "o5").exists()
+
+
+def _mvsec_folder(root, duration_s=0.25):
+    """A folder laid out like MVSEC: indoor_flying1 (MVSEC's fisheye lenses, half scale) and its
+    ``indoor_flying_calib/``."""
+    sim = simulate("indoor_flying", root, name="indoor_flying1", duration_s=duration_s, seed=2, progress=False,
+                   camera_scale=0.5, lens="mvsec")
+    shutil.move(str(sim["calib_dir"]), str(root / "indoor_flying_calib"))
+    return root
+
+
+#: indoor_flying1's evaluated section in the demo_on_a_section run: GT frames 0:3 of its 0.25 s (MVSEC's
+#: 60:1340 lies beyond a short file)
+SHORT_SECTION = EvaluatedSection("indoor_flying1", "gt_frames", 0, 3)
+
+
+@pytest.fixture(scope="module")
+def demo_on_a_section(checkpoint, tmp_path_factory):
+    """``run_demo --mvsec`` scoring indoor_flying1's evaluated section (:data:`SHORT_SECTION`), without
+    --all-windows; the windows each comparison figure drew and what the demo printed."""
+    import eval.figures_compare as compare
+
+    root = _mvsec_folder(tmp_path_factory.mktemp("mvsec_section"))
+    out = root.parent / "out"
+    drawn = []
+    real = compare.propagate_flow_gt
+
+    def spy(ts, flow, t0, t1, *args, **kwargs):
+        drawn.append((t0, t1))
+        return real(ts, flow, t0, t1, *args, **kwargs)
+
+    said = io.StringIO()
+    with pytest.MonkeyPatch.context() as mp, contextlib.redirect_stdout(said):
+        mp.setitem(EVALUATED_SECTIONS, "indoor_flying1", SHORT_SECTION)
+        mp.setattr(compare, "propagate_flow_gt", spy)
+        run_demo(out, mvsec=root, checkpoint=checkpoint, progress=False, jobs=1, figures=0)
+    with h5py.File(root / "indoor_flying1_gt.hdf5", "r") as f:
+        ts = f["davis/left/flow_dist_ts"][:]
+    return out, drawn, (float(ts[0]), float(ts[3])), said.getvalue()
+
+
+def test_demo_mvsec_comparison_figures_draw_a_window_of_the_evaluated_section(demo_on_a_section):
+    """The side-by-side figures draw a window that the tables score: one inside the evaluated section (they
+    drew the middle of the whole recording, on real outdoor_day1 a hundred seconds before its section)."""
+    out, drawn, (s0, s1), _ = demo_on_a_section
+    assert sorted(p.name for p in (out / "figures").glob("*_comparison.png")) == [
+        "indoor_flying1_dt1_comparison.png", "indoor_flying1_dt4_comparison.png"]
+    assert len(drawn) == 2
+    for t0, t1 in drawn:
+        assert s0 <= t0 and t1 <= s1, (drawn, s0, s1)
+    scored = {json.loads(p.read_text())["dt"]: json.loads(p.read_text())["windows"]
+              for p in (out / "eval" / "indoor_flying1").glob("1_patch_dt*/metrics.json")}
+    for (t0, _), dt in zip(drawn, (1, 4), strict=True):  # a window the table's cell averages
+        assert any(w["status"] == "ok" and w["t0_s"] == t0 for w in scored[dt]), (dt, t0)
 
 
 def test_demo_bad_input(checkpoint, tmp_path, capsys):
