@@ -405,7 +405,9 @@ def _tables(out: Path, names: list[str], note: str | None = None) -> str:
 
 def _comparison_figures(out: Path, name: str, paths: dict, results: dict) -> list[Path]:
     """One figure per dt: events, GT and each method's flow on the sequence's middle evaluated window (of its
-    evaluated section, ``paths["section"]``, where it has one)."""
+    evaluated section, ``paths["section"]``, where it has one). A figure that cannot be drawn (no window that
+    every method solved, as where one method flagged them all) is a note; the tables do not depend on it."""
+    from eval.figures import FigureError
     from eval.figures_compare import save_comparison_figure
 
     written = []
@@ -414,9 +416,12 @@ def _comparison_figures(out: Path, name: str, paths: dict, results: dict) -> lis
         if not preds:
             continue
         path = out / "figures" / f"{name}_dt{dt}_comparison.png"
-        written.append(save_comparison_figure(path, paths["data"], paths["gt"], preds,
-                                              title=f"{name}, dt = {dt} frame{'s' if dt > 1 else ''}",
-                                              section=paths.get("section")))
+        try:
+            written.append(save_comparison_figure(path, paths["data"], paths["gt"], preds,
+                                                  title=f"{name}, dt = {dt} frame{'s' if dt > 1 else ''}",
+                                                  section=paths.get("section")))
+        except FigureError as exc:
+            _say(f"cmax demo: note: {name}, dt = {dt}: no comparison figure ({exc}); the tables are unaffected")
     return written
 
 

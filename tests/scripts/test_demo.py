@@ -220,11 +220,12 @@ SHORT_SECTION = EvaluatedSection("indoor_flying1", "gt_frames", 0, 3)
 @pytest.fixture(scope="module")
 def demo_on_a_section(checkpoint, tmp_path_factory):
     """``run_demo --mvsec`` scoring indoor_flying1's evaluated section (:data:`SHORT_SECTION`), without
-    --all-windows; the windows each comparison figure drew and what the demo printed."""
+    --all-windows: ``{"root": the folder, "out", "drawn": the (t0, t1) each comparison figure drew, "section":
+    (t_start, t_end), "said": what the demo printed}``."""
     import eval.figures_compare as compare
 
-    root = _mvsec_folder(tmp_path_factory.mktemp("mvsec_section"))
-    out = root.parent / "out"
+    base = tmp_path_factory.mktemp("demo_section")
+    root, out = _mvsec_folder(base / "mvsec"), base / "out"
     drawn = []
     real = compare.propagate_flow_gt
 
@@ -239,13 +240,14 @@ def demo_on_a_section(checkpoint, tmp_path_factory):
         run_demo(out, mvsec=root, checkpoint=checkpoint, progress=False, jobs=1, figures=0)
     with h5py.File(root / "indoor_flying1_gt.hdf5", "r") as f:
         ts = f["davis/left/flow_dist_ts"][:]
-    return out, drawn, (float(ts[0]), float(ts[3])), said.getvalue()
+    return {"root": root, "out": out, "drawn": drawn, "section": (float(ts[0]), float(ts[3])),
+            "said": said.getvalue()}
 
 
 def test_demo_mvsec_comparison_figures_draw_a_window_of_the_evaluated_section(demo_on_a_section):
     """The side-by-side figures draw a window that the tables score: one inside the evaluated section (they
     drew the middle of the whole recording, on real outdoor_day1 a hundred seconds before its section)."""
-    out, drawn, (s0, s1), _ = demo_on_a_section
+    out, drawn, (s0, s1) = (demo_on_a_section[k] for k in ("out", "drawn", "section"))
     assert sorted(p.name for p in (out / "figures").glob("*_comparison.png")) == [
         "indoor_flying1_dt1_comparison.png", "indoor_flying1_dt4_comparison.png"]
     assert len(drawn) == 2
@@ -255,6 +257,33 @@ def test_demo_mvsec_comparison_figures_draw_a_window_of_the_evaluated_section(de
               for p in (out / "eval" / "indoor_flying1").glob("1_patch_dt*/metrics.json")}
     for (t0, _), dt in zip(drawn, (1, 4), strict=True):  # a window the table's cell averages
         assert any(w["status"] == "ok" and w["t0_s"] == t0 for w in scored[dt]), (dt, t0)
+
+
+def test_demo_a_comparison_figure_that_cannot_be_drawn_is_a_note(demo_on_a_section, tmp_path, capsys):
+    """A method that flagged every window leaves no window to draw: the demo says so and goes on to the
+    tables (the FigureError was a traceback, after every solve and evaluation, and no tables were written)."""
+    import numpy as np
+
+    from cmax.result_file import ResultWriter, WindowRecord, read_result
+    from scripts.demo import _comparison_figures
+
+    out, root = demo_on_a_section["out"], demo_on_a_section["root"]
+    runs = out / "runs" / "indoor_flying1"
+    src = read_result(runs / "patch_dt1.h5", load_flow=False)
+    flagged = tmp_path / "flagged_dt1.h5"
+    with ResultWriter(flagged, len(src), src.sensor_size, dict(src.attrs)) as writer:
+        for k in range(len(src)):
+            writer.write(k, WindowRecord(float(src.t0_s[k]), float(src.t1_s[k]),
+                                         np.zeros((2, *src.sensor_size), np.float32), float("nan"), float("nan"),
+                                         0.0, 0, int(src.num_events[k]), "flagged: too_few_events"))
+    paths = {"data": root / "indoor_flying1_data.hdf5", "gt": root / "indoor_flying1_gt.hdf5", "section": None}
+    capsys.readouterr()
+    written = _comparison_figures(tmp_path, "indoor_flying1", paths, {
+        (METHOD_PATCH, 1): flagged, (METHOD_NET, 1): runs / "network_dt1.h5", (METHOD_NET, 4): runs / "network_dt4.h5"})
+    said = capsys.readouterr().out
+    assert written == [tmp_path / "figures" / "indoor_flying1_dt4_comparison.png"] and written[0].is_file()
+    assert ("cmax demo: note: indoor_flying1, dt = 1: no comparison figure (no window solved by every method and "
+            "covered by the GT); the tables are unaffected") in said
 
 
 def test_demo_bad_input(checkpoint, tmp_path, capsys):
