@@ -35,7 +35,8 @@ sequences (1 s, 0.8 s and 1 s instead of 4 s, 3 s and 3 s).
 ``--mvsec DIR`` runs steps 1-4 on a real MVSEC folder instead (``outdoor_day1``,
 ``indoor_flying1``-``3``: ``<seq>_data.hdf5``, ``<seq>_gt.hdf5`` and the calibration folder
 ``<scene>_calib/`` or ``<seq>_calib/`` holding ``camchain-*.yaml`` for the egomotion solver), with a
-message naming whatever is missing.
+message naming whatever is missing; the tables' note names each sequence's evaluated section (and the part of
+it that files ending inside it hold), or says ``--all-windows`` scored every window.
 
 Results go under ``OUT/runs/<seq>/`` (result files) and ``OUT/eval/<seq>/<k>_<method>_dt<dt>/`` (``metrics.json``
 and figures). A rerun recomputes them from the cached sequences; the solvers, the network and the
@@ -180,7 +181,8 @@ def _cached_sequence(seq: DemoSequence, cache: Path, progress: bool) -> dict:
 def _sequence_problem(name: str, paths: dict, all_windows: bool) -> str | None:
     """Why a sequence's files cannot give a table row (unreadable data or GT, or an evaluated section
     outside its events), checked before anything is solved; None when they can. Records the evaluated
-    section as ``paths["section"]`` (``(t_start, t_end)`` s; None with ``all_windows``)."""
+    section as ``paths["section"]`` (``(t_start, t_end)`` s; None with ``all_windows``) and what the tables
+    say of it as ``paths["section_said"]``; a note where the files end inside it (only that part is scored)."""
     import numpy as np
 
     from cmax.mvsec import MvsecData
@@ -211,9 +213,37 @@ def _sequence_problem(name: str, paths: dict, all_windows: bool) -> str | None:
             return (f"its evaluated section, [{t0:.3f}, {t1:.3f}] s, lies outside its events, [{first:.3f}, "
                     f"{last:.3f}] s; {hint}")
         paths["section"] = (t0, t1)
+        paths["section_said"], cut = _section_said(EVALUATED_SECTIONS[name], (t0, t1), first, last, gt_ts)
+        if cut:
+            _say(f"cmax demo: note: {name}: {cut}")
     for key, table in absent:  # a sequence that is scored, without some of the tables
         _say(f"cmax demo: note: {paths['gt']}: no {key}, so {name} has no row in the {table} table")
     return None
+
+
+def _section_said(section, times: tuple[float, float], first: float, last: float, gt_ts) -> tuple[str, str]:
+    """``(what the tables say of a sequence's evaluated section, why only part of it is scored or "")``:
+    ``section`` (an :class:`eval.protocols.EvaluatedSection`) at ``times`` (absolute s), on files whose
+    events span ``first``-``last`` s and whose GT flow ends at ``gt_ts[-1]``."""
+    def after(t: float) -> str:  # seconds after the first event (round(-1e-6, 2) + 0.0: "0.00", not "-0.00")
+        return f"{round(t - first, 2) + 0.0:.2f}"
+
+    t0, t1 = times
+    span = f"{after(t0)}-{after(t1)} s after its first event"
+    if section.kind == "gt_frames":
+        # a stop past the GT's last frame is clipped to it by section_time_range: t1 is then the files' end
+        past = section.stop is not None and section.stop > len(gt_ts) - 1
+        stop = "" if section.stop is None else f"{section.stop:g}"
+        said = f"GT frames {section.start:g}:{stop} ({f'from {after(t0)} s after its first event' if past else span})"
+    else:
+        said, past = span, False
+    held0, held1 = max(t0, first), min(t1, last, float(gt_ts[-1]))
+    if not (past or held1 < t1 - 1e-3 or held0 > t0 + 1e-3):  # (within a millisecond: the GT's stamps and
+        return f"{section.sequence} {said}", ""                # the events' are not the same clock ticks)
+    held = f"{after(held0)}-{after(held1)} s after its first event"
+    cut = (f"its evaluated section is {said}, but its files end inside it (events at {after(last)} s, GT flow "
+           f"at {after(float(gt_ts[-1]))} s after its first event): only {held} is scored")
+    return f"{section.sequence} {said}, of which its files hold only {held}", cut
 
 
 def _mvsec_inputs(root: Path, all_windows: bool = False) -> list[tuple[str, dict]]:
@@ -510,8 +540,11 @@ def run_demo(out: str | Path = "demo_out", *, quick: bool = False, mvsec: str | 
         inputs.append((ego.name, ego_paths))
     if real and mvsec is None:
         _real_recording(out, jobs, progress)
-    note = ("Scored on every window (--all-windows), not only MVSEC's evaluated sections."
-            if mvsec is not None and all_windows else None)
+    note = None
+    if mvsec is not None:  # which part of each sequence the tables score
+        note = ("Scored on every window (--all-windows), not only MVSEC's evaluated sections." if all_windows else
+                "Scored on MVSEC's evaluated sections: "
+                + "; ".join(p.get("section_said") or f"{n} every window" for n, p in inputs) + ".")
     table = _tables(out, [name for name, _ in inputs], note)
     seconds = time.perf_counter() - start
     _say("\n" + table)

@@ -286,6 +286,34 @@ def test_demo_a_comparison_figure_that_cannot_be_drawn_is_a_note(demo_on_a_secti
             "covered by the GT); the tables are unaffected") in said
 
 
+def test_demo_mvsec_tables_say_which_section_of_each_sequence_they_score(demo_on_a_section, capsys):
+    """Without --all-windows the tables name each sequence's evaluated section (they said nothing of what was
+    scored), and files that end inside it (a short or cut download) are named, before anything is solved,
+    with the part that is scored."""
+    from scripts.demo import _mvsec_inputs
+
+    out, root = demo_on_a_section["out"], demo_on_a_section["root"]
+    said = ("Scored on MVSEC's evaluated sections: indoor_flying1 GT frames 0:3 (0.00-0.15 s after its first "
+            "event).")
+    assert said in (out / "tables.md").read_text()
+    assert f"% {said}" in (out / "tables.tex").read_text()
+    assert "hold only" not in demo_on_a_section["said"]
+    # a section past the files' end (MVSEC's own stops at GT frame 1340, 67 s in)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setitem(EVALUATED_SECTIONS, "indoor_flying1", EvaluatedSection("indoor_flying1", "gt_frames", 2, 1340))
+        capsys.readouterr()
+        (name, paths), = _mvsec_inputs(root)
+    note = capsys.readouterr().out
+    with h5py.File(root / "indoor_flying1_data.hdf5", "r") as f:
+        t = f["davis/left/events"][:, 2]
+    held = f"0.10-{t[-1] - t[0]:.2f} s after its first event"
+    assert (f"cmax demo: note: indoor_flying1: its evaluated section is GT frames 2:1340 (from 0.10 s after its "
+            f"first event), but its files end inside it (events at {t[-1] - t[0]:.2f} s, GT flow at 0.25 s after its "
+            f"first event): only {held} is scored") in note
+    assert paths["section_said"] == ("indoor_flying1 GT frames 2:1340 (from 0.10 s after its first event), of "
+                                     f"which its files hold only {held}")
+
+
 def test_demo_bad_input(checkpoint, tmp_path, capsys):
     empty = tmp_path / "empty"
     empty.mkdir()
