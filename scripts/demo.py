@@ -250,7 +250,14 @@ def _mvsec_inputs(root: Path, all_windows: bool = False) -> list[tuple[str, dict
     """The MVSEC sequences present under ``root`` with their files; DemoError naming what is missing
     when none is complete, a note for each incomplete one. Each sequence's data, GT, evaluated section
     and calibration are checked here, before anything is solved."""
-    from eval.calibration import CalibrationError, calibration_maps, find_camchain, read_camchain
+    from eval.calibration import (
+        CalibrationError,
+        calibration_maps,
+        computed_rectification_maps,
+        find_camchain,
+        has_calibration_maps,
+        read_camchain,
+    )
 
     if not root.is_dir():
         raise DemoError(f"--mvsec {root}: " + ("not a folder" if root.exists() else "no such folder"))
@@ -276,15 +283,23 @@ def _mvsec_inputs(root: Path, all_windows: bool = False) -> list[tuple[str, dict
                 camchain = find_camchain(paths["calib"])
                 with warnings.catch_warnings():  # the solver's own reading warns, once
                     warnings.simplefilter("ignore")
-                    read_camchain(camchain)  # a file that does not parse is found here, before any solve
+                    stereo = read_camchain(camchain)  # a file that does not parse is found here, before any solve
             except (CalibrationError, ValueError, OSError) as exc:
                 where = "" if str(paths["calib"]) in str(exc) else f"{paths['calib']}: "
                 _say(f"cmax demo: note: {name}: {where}{exc}; the egomotion solver is skipped for it")
                 paths["calib"] = None
             else:
-                # a real camera's lens: the egomotion solvers run on events rectified with the folder's maps
+                # a real camera's lens: the egomotion solvers run on rectified events (cmax solve --rectify), with
+                # the folder's maps or, where it holds no map file, maps computed from the calibration (raw
+                # fisheye pixels modelled with the rectified camera gave a far worse motion)
                 try:
-                    calibration_maps(camchain, need_right=True)
+                    if has_calibration_maps(camchain):
+                        calibration_maps(camchain, need_right=True)
+                    else:
+                        for key, cam in (("cam0", stereo.left), ("cam1", stereo.right)):
+                            computed_rectification_maps(cam, key)
+                        _say(f"cmax demo: note: {name}: {paths['calib']} holds no rectification maps; the egomotion "
+                             "solvers rectify its events with maps computed from the calibration")
                     paths["rectify"] = True
                 except CalibrationError as exc:
                     _say(f"cmax demo: note: {name}: {exc}; the egomotion solvers model its raw pixels with the "

@@ -314,6 +314,45 @@ def test_demo_mvsec_tables_say_which_section_of_each_sequence_they_score(demo_on
                                      f"which its files hold only {held}")
 
 
+def test_demo_mvsec_rectifies_with_maps_computed_from_a_calibration_without_map_files(demo_on_a_section, tmp_path,
+                                                                                       capsys):
+    """A calibration folder with the camchain and no map files: the egomotion solvers rectify the events with
+    maps computed from the calibration, as cmax solve --rectify does (the demo ran them on the raw fisheye
+    pixels, where cmax solve itself says to pass --rectify: ARPE 43 deg against 27 with the maps, on a 0.3 s
+    simulated indoor_flying1). A calibration whose maps cannot be computed keeps the raw pixels, with a note."""
+    from scripts.demo import _mvsec_inputs
+
+    root = tmp_path / "mvsec"
+    shutil.copytree(demo_on_a_section["root"], root)
+    for p in (root / "indoor_flying_calib").glob("*_map.txt"):
+        p.unlink()
+    capsys.readouterr()
+    (name, paths), = _mvsec_inputs(root, all_windows=True)
+    said = capsys.readouterr().out
+    assert paths["calib"] == root / "indoor_flying_calib" and paths.get("rectify") is True
+    assert (f"cmax demo: note: indoor_flying1: {root / 'indoor_flying_calib'} holds no rectification maps; the "
+            "egomotion solvers rectify its events with maps computed from the calibration") in said
+    # the solve the demo then runs: on events rectified with the computed maps
+    out = tmp_path / "ego.h5"
+    assert main(["solve", str(paths["data"]), "--dt", "4", "--method", "egomotion", "--calib", str(paths["calib"]),
+                 "--out", str(out), "--rectify", "--no-progress"]) == 0
+    from cmax.result_file import read_result
+
+    ego = read_result(out, load_flow=False)
+    assert ego.attrs["rectified_events"] and ego.attrs["rectification_maps"] == "computed from the calibration"
+    # distortion coefficients that cannot be inverted over the sensor: no maps, the raw pixels, a note
+    camchain = next((root / "indoor_flying_calib").glob("camchain-*.yaml"))
+    text = camchain.read_text()
+    start = text.index("distortion_coeffs")
+    end = text.index("]", start)
+    camchain.write_text(text[:start] + "distortion_coeffs: [5.0, -9.0, 9.0, -9.0" + text[end:])
+    capsys.readouterr()
+    (name, paths), = _mvsec_inputs(root, all_windows=True)
+    said = capsys.readouterr().out
+    assert paths["calib"] is not None and not paths.get("rectify")
+    assert "cannot be inverted" in said and "(no --rectify)" in said
+
+
 def test_demo_bad_input(checkpoint, tmp_path, capsys):
     empty = tmp_path / "empty"
     empty.mkdir()
