@@ -138,15 +138,17 @@ def _say(message: str) -> None:
     print(message, flush=True)
 
 
-def _cmax(args: list[str], what: str) -> None:
-    """Run one ``cmax`` subcommand in-process; a non-zero exit status raises :class:`DemoError`; an
-    interrupt propagates without the subcommand's message (the demo's own says what is kept)."""
+def _cmax(args: list[str], what: str, allowed: tuple[int, ...] = (0,)) -> int:
+    """Run one ``cmax`` subcommand in-process; returns its exit status, one of ``allowed``; another raises
+    :class:`DemoError`; an interrupt propagates without the subcommand's message (the demo's own says what
+    is kept)."""
     from scripts.cli import main
 
     _say("$ cmax " + shlex.join(args))
     rc = main(args, nested=True)
-    if rc != 0:
+    if rc not in allowed:
         raise DemoError(f"{what} failed (cmax {args[0]} exited with status {rc}; its message is above)")
+    return rc
 
 
 def _cached_sequence(seq: DemoSequence, cache: Path, progress: bool) -> dict:
@@ -342,7 +344,11 @@ def _evaluate(name: str, paths: dict, pred: Path, dt: int, method: str, folder: 
             "--out", str(folder), "--method", method, "--sequence", name, "--figures", str(figures)]
     args += ([] if progress else ["--no-progress"]) + (["--all-windows"] if all_windows else [])
     shutil.rmtree(folder, ignore_errors=True)
-    _cmax(args, f"evaluating {method} on {name}, dt = {dt}")
+    # status 1: no window could be scored (none in the evaluated section, or every one there flagged by the
+    # method); its metrics.json says which, and the method's cells stay empty rather than the demo failing
+    if _cmax(args, f"evaluating {method} on {name}, dt = {dt}", allowed=(0, 1)) == 1:
+        _say(f"cmax demo: note: {method} on {name}, dt = {dt}: no window could be scored (the statuses are above "
+             f"and in {folder / 'metrics.json'}); its cells in the tables are empty")
 
 
 def _runs_folder(out: Path, name: str, paths: dict, progress: bool) -> tuple[Path, list[str], str]:

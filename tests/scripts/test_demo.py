@@ -353,6 +353,32 @@ def test_demo_mvsec_rectifies_with_maps_computed_from_a_calibration_without_map_
     assert "cannot be inverted" in said and "(no --rectify)" in said
 
 
+def test_demo_an_evaluation_that_scores_no_window_is_a_note(demo_on_a_section, tmp_path, capsys):
+    """An evaluated section that no dt = 4 window fits in (files ending just inside it), or a method that
+    flagged every window there: cmax evaluate scores nothing and exits with status 1; the demo says so and
+    the tables are written without those cells (the demo failed, after every solve, with no tables)."""
+    from scripts.demo import _evaluate, _mvsec_inputs, _tables
+
+    root, out = demo_on_a_section["root"], demo_on_a_section["out"]
+    with pytest.MonkeyPatch.context() as mp:  # 0.05-0.15 s: two dt = 1 windows, no 0.125 s dt = 4 window
+        mp.setitem(EVALUATED_SECTIONS, "indoor_flying1", EvaluatedSection("indoor_flying1", "gt_frames", 1, 3))
+        (name, paths), = _mvsec_inputs(root)
+        runs = out / "runs" / name
+        capsys.readouterr()
+        for dt in (1, 4):
+            _evaluate(name, paths, runs / f"patch_dt{dt}.h5", dt, METHOD_PATCH, tmp_path / "eval" / name /
+                      f"1_patch_dt{dt}", False, False, 0)
+    said = capsys.readouterr().out
+    folder = tmp_path / "eval" / name / "1_patch_dt4"
+    assert (f"cmax demo: note: {METHOD_PATCH} on indoor_flying1, dt = 4: no window could be scored (the statuses "
+            f"are above and in {folder / 'metrics.json'}); its cells in the tables are empty") in said
+    assert "dt = 1: no window" not in said
+    assert json.loads((folder / "metrics.json").read_text())["flow_not_evaluated"]["status_counts"] == {
+        "outside_section": 5}
+    table = _tables(tmp_path, [name])
+    assert f"| dt = 1 frame | {METHOD_PATCH} |" in table and f"| dt = 4 frames | {METHOD_PATCH} |" not in table
+
+
 def test_demo_bad_input(checkpoint, tmp_path, capsys):
     empty = tmp_path / "empty"
     empty.mkdir()
