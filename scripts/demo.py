@@ -181,8 +181,8 @@ def _cached_sequence(seq: DemoSequence, cache: Path, progress: bool) -> dict:
 
 
 def _sequence_problem(name: str, paths: dict, all_windows: bool) -> str | None:
-    """Why a sequence's files cannot give a table row (unreadable data or GT, or an evaluated section
-    outside its events), checked before anything is solved; None when they can. Records the evaluated
+    """Why a sequence's files cannot give a table row (unreadable data or GT, no frame windows, or an evaluated
+    section outside its events), checked before anything is solved; None when they can. Records the evaluated
     section as ``paths["section"]`` (``(t_start, t_end)`` s; None with ``all_windows``) and what the tables
     say of it as ``paths["section_said"]``; a note where the files end inside it (only that part is scored)."""
     import numpy as np
@@ -197,6 +197,15 @@ def _sequence_problem(name: str, paths: dict, all_windows: bool) -> str | None:
             if n == 0:
                 return f"{paths['data']}: davis/left/events holds no events"
             first, last = float(d.events_array(0, 1)[0, 2]), float(d.events_array(n - 1, n)[0, 2])
+            with warnings.catch_warnings():  # the frame windows the solvers take (their own reading warns, once)
+                warnings.simplefilter("ignore")
+                try:
+                    windows = d.frame_windows(4)
+                except ValueError as exc:
+                    return f"{exc} (the solvers' frame windows)"
+            if not windows:
+                return (f"{paths['data']}: davis/left/image_raw_ts holds {d.image_ts.shape[0]} grayscale frames, "
+                        "fewer than the 5 of a dt = 4 window")
         with MvsecGT(paths["gt"]) as gt:
             gt_ts = np.asarray(gt.flow_dist_ts, dtype=np.float64)
             absent = [] if gt.has("pose") else [("davis/left/pose", "egomotion")]

@@ -379,6 +379,38 @@ def test_demo_an_evaluation_that_scores_no_window_is_a_note(demo_on_a_section, t
     assert f"| dt = 1 frame | {METHOD_PATCH} |" in table and f"| dt = 4 frames | {METHOD_PATCH} |" not in table
 
 
+def test_demo_mvsec_data_without_frame_windows_is_skipped_before_anything_is_solved(demo_on_a_section, tmp_path,
+                                                                                    capsys):
+    """A data file without the grayscale frames' times, or with too few frames for a dt = 4 window, is skipped
+    with the reason at the input check, and the other sequences run (cmax solve failed on it, after the
+    sequences before it were solved, and the demo stopped without tables)."""
+    import numpy as np
+
+    from scripts.demo import _mvsec_inputs
+
+    root = tmp_path / "mvsec"
+    shutil.copytree(demo_on_a_section["root"], root)
+    for kind in ("data", "gt"):  # a second, complete sequence
+        shutil.copyfile(root / f"indoor_flying1_{kind}.hdf5", root / f"indoor_flying2_{kind}.hdf5")
+    with h5py.File(root / "indoor_flying1_data.hdf5", "a") as f:
+        del f["davis/left/image_raw_ts"]
+    capsys.readouterr()
+    assert [name for name, _ in _mvsec_inputs(root, all_windows=True)] == ["indoor_flying2"]
+    said = capsys.readouterr().out
+    assert (f"skipping outdoor_day1 (missing outdoor_day1_data.hdf5, outdoor_day1_gt.hdf5); indoor_flying1 "
+            f"({root / 'indoor_flying1_data.hdf5'}: davis/left/image_raw_ts: missing key (the solvers' frame "
+            "windows))") in said
+    with h5py.File(root / "indoor_flying2_data.hdf5", "a") as f:
+        g = f["davis/left"]
+        ts, inds = g["image_raw_ts"][:4], g["image_raw_event_inds"][:4]
+        for key, value in (("image_raw_ts", ts), ("image_raw_event_inds", inds), ("image_raw", g["image_raw"][:4])):
+            del g[key]
+            g.create_dataset(key, data=np.asarray(value))
+    with pytest.raises(DemoError, match=r"indoor_flying2 \(.*indoor_flying2_data.hdf5: davis/left/image_raw_ts "
+                                        r"holds 4 grayscale frames, fewer than the 5 of a dt = 4 window\)"):
+        _mvsec_inputs(root, all_windows=True)
+
+
 def test_demo_bad_input(checkpoint, tmp_path, capsys):
     empty = tmp_path / "empty"
     empty.mkdir()
