@@ -166,12 +166,14 @@ from eval.protocols import (
 __all__ = [
     "ALIGNED_DEPTH_CAP_M",
     "DEPTH_CAP_M",
+    "DEPTH_MATCH_SLACK_S",
     "METRICS_FORMAT",
     "METRICS_VERSION",
     "PARTS_DIR",
     "EvaluationError",
     "evaluate_flow",
     "match_frame_windows",
+    "nearest_depth_frame",
     "sequence_name_from_path",
     "sequence_name_mismatch",
 ]
@@ -654,6 +656,19 @@ class _Parts:
 DEPTH_ONLY_STATUSES = (NO_MOTION_DEPTH,)
 
 
+#: Slack of "within half a GT depth interval" (s): a microsecond, the events' time resolution. A window starting
+#: midway between two depth frames is within half an interval of both; on MVSEC's clock (about 1.5e9 s, float64
+#: steps of 2.4e-7 s) the rounding of the times and of the interval put 20 of 99 such windows beyond it.
+DEPTH_MATCH_SLACK_S = 1e-6
+
+
+def nearest_depth_frame(dts: np.ndarray, t0_s: float, half: float) -> int | None:
+    """Index of the GT depth frame (times ``dts``) nearest ``t0_s``, or None where it is farther than ``half`` (half
+    the depth interval) plus :data:`DEPTH_MATCH_SLACK_S`."""
+    j = int(np.argmin(np.abs(dts - t0_s)))
+    return None if abs(dts[j] - t0_s) > half + DEPTH_MATCH_SLACK_S else j
+
+
 def _depth_frame(inp: _Inputs, k: int, key: str, dts: np.ndarray, half: float, raw: bool, align: bool = False):
     """(predicted depth [m], GT depth [m], event mask) of window ``k`` (the GT depth frame nearest its
     start; ``raw``: from ``depth_image_raw``), or None where no GT depth frame is within half a depth
@@ -664,8 +679,8 @@ def _depth_frame(inp: _Inputs, k: int, key: str, dts: np.ndarray, half: float, r
     stays NaN), and a finite negative ``depth_m`` is scored as 0 m, the near end of the range (as Zhou et al.
     clip theirs to it), not as given, which made one such pixel's error as large as its value)."""
     t0, t1, _, e0, e1 = inp.window(k)
-    j = int(np.argmin(np.abs(dts - t0)))
-    if abs(dts[j] - t0) > half or e1 <= e0:
+    j = nearest_depth_frame(dts, t0, half)
+    if j is None or e1 <= e0:
         return None
     pred = np.asarray(inp.pred.extras[key][k], dtype=np.float64)
     if key == "inverse_depth":

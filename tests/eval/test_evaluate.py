@@ -852,6 +852,26 @@ def test_gt_depth_times_that_cannot_be_matched_are_refused_and_one_frame_is_matc
     assert m["depth"]["10"] == pytest.approx(0.5) and m["depth_details"]["per_threshold"]["10"]["n_frames"] == 1
 
 
+@pytest.mark.parametrize("base_s", [1000.0, 1.5e9])
+def test_a_window_midway_between_two_depth_frames_is_matched_on_any_clock(base_s):
+    """A window that starts midway between two GT depth frames is within half a depth interval of both: matched
+    (the first), on the simulator's clock and on MVSEC's (about 1.5e9 s), where the float64 rounding of the times
+    and of the interval put 20 of 99 such windows beyond it. Against a naive rule on integer microseconds."""
+    from eval.evaluate import nearest_depth_frame
+
+    us = 50_000 * np.arange(100)  # 20 Hz, in microseconds after base_s
+    dts = base_s + us * 1e-6
+    half = 0.5 * float(np.median(np.diff(dts)))
+    rng = np.random.default_rng(0)
+    offsets = np.concatenate([25_000 + 50_000 * np.arange(99),  # midway
+                              rng.integers(-30_000, 50_000 * 99 + 30_000, 200)])  # anywhere, some beyond the ends
+    for off in offsets:
+        dist = np.abs(us - off)
+        naive = int(np.argmin(dist)) if dist.min() <= 25_000 else None  # (argmin: the first of a tie)
+        got = nearest_depth_frame(dts, base_s + off * 1e-6, half)
+        assert got == naive or (got is not None and naive is not None and dist[got] == dist[naive]), (off, got, naive)
+
+
 def test_depth_windows_without_a_gt_depth_frame_near_are_stated_by_the_tables(seq, tmp_path):
     """What cmax evaluate writes of the depth windows it scores (depth_details per_threshold n_frames, beside the
     windows and the section) is enough for the depth table's coverage note: a GT depth frame near the first
