@@ -81,7 +81,8 @@ Optional depth and egomotion (used when the result file has these extra per-wind
 
 * ``depth_m`` (K, H, W) metres, or ``inverse_depth`` (K, H, W) 1/m (``depth = 1 / inverse_depth``;
   non-positive values are infinite depth, NaN no estimate): compared with the GT depth frame nearest to ``t0``
-  (within half a GT depth interval, the GT flow's for a single depth frame; the depth times must be finite and
+  (within half a GT depth interval and :data:`DEPTH_MATCH_SLACK_S`, the GT flow's for a single depth frame; the
+  depth times must be finite and
   increasing; ``depth_image_raw`` where the GT file has it, since predictions
   and events are on the raw, unrectified pixel grid, else ``depth_image_rect``; recorded as
   ``depth_details["gt_key"]``) over pixels with events, at 10/20/30 m
