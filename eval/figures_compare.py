@@ -84,7 +84,8 @@ def save_comparison_figure(path: str | os.PathLike, data_path, gt_path, results:
     fig, axes = plt.subplots(1, ncols, figsize=(2.9 * ncols, 2.9 * h / w + 0.9), squeeze=False)
     axes = axes[0]
     axes[0].imshow(np.log1p(count), cmap="gray", interpolation="nearest")
-    axes[0].set_title(f"events ({len(events)})", fontsize=8)
+    # (a log scale, which the window figure's linear events panel is not: said, so the two are not compared as one)
+    axes[0].set_title(f"events ({len(events)}), log(1 + count)", fontsize=8)
     axes[0].set_xticks([])
     axes[0].set_yticks([])
     scale = flow_panel(axes[1], _without_no_gt(gt, valid), has, title="ground truth", no_value="no GT")

@@ -62,6 +62,7 @@ def test_the_gt_panel_draws_pixels_without_gt_grey(seq, tmp_path, monkeypatch):
     assert np.all(rgb[no_gt] == grey)  # (white where the GT is zero before)
     scale = float(np.percentile(np.hypot(gt[0], gt[1])[with_gt], 99))
     np.testing.assert_array_equal(rgb[with_gt], flow_to_rgb(gt, max_flow=scale)[with_gt])
+    assert captured["axes"][0].get_title() == f"events ({len(ev)}), log(1 + count)"  # (its scale unsaid before)
     assert captured["axes"][1].get_title() == f"ground truth (grey: no GT)\nfull saturation at {scale:.3g} px"
     assert captured["axes"][2].get_title().endswith(f"\nfull saturation at {scale:.3g} px")
     assert np.all(np.asarray(captured["axes"][2].images[0].get_array())[has] == 255)  # zero flow: white
