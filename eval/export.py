@@ -101,12 +101,15 @@ def export_ecd(data_path, out_dir, gt_path=None, calib=None, camera: str = "left
 
 def _calib_txt_line(calib, camera: str) -> str:
     """The ``calib.txt`` line of the camera's calibration entry, or an :class:`ExportError` where it has none."""
-    from eval.calibration import find_camchain, read_camera, rectification_shift_px
+    from eval.calibration import CalibrationError, find_camchain, read_camera, rectification_shift_px
 
     key = "cam1" if camera == "right" else "cam0"
-    cam = read_camera(find_camchain(calib), key)
+    try:  # (a calibration that cannot be read was a CalibrationError traceback: --to dsec names it, as here)
+        cam = read_camera(find_camchain(calib), key)
+        shift = rectification_shift_px(cam)
+    except CalibrationError as exc:
+        raise ExportError(f"--calib {calib}: {exc}") from exc
     k = np.asarray(cam.distortion_coeffs, dtype=np.float64)
-    shift = rectification_shift_px(cam)
     if shift is not None and shift[1] <= PINHOLE_SHIFT_PX:
         # a camera its rectification moves no pixel of (the simulator's pinhole, written as an equidistant fit):
         # the pinhole of its projection matrix, with no distortion

@@ -151,6 +151,20 @@ def test_a_fisheye_has_no_calib_txt(sim, tmp_path, capsys):
     assert "has no calib.txt form" in err and not (tmp_path / "ecd").exists()  # (nothing written)
 
 
+@pytest.mark.parametrize("to", ["ecd", "dsec"])
+def test_a_calibration_that_cannot_be_read_is_a_one_line_error(sim, tmp_path, capsys, to):
+    """A --calib file that is no calibration, or a path that is none, was a CalibrationError traceback with --to ecd
+    (--to dsec named it): one line naming the option and the file, nothing written, for both."""
+    bad = tmp_path / "not_a_camchain.yaml"
+    bad.write_text("1, 2, 0\n")
+    for calib in (bad, tmp_path / "no_such_calib"):
+        out = tmp_path / f"{to}_{calib.name}"
+        rc = main(["convert", str(sim["data"]), "--to", to, "--out", str(out), "--calib", str(calib)])
+        err = capsys.readouterr().err
+        assert rc == 2 and err.startswith(f"cmax: error: --calib {calib}: ") and err.count("\n") == 1, err
+        assert not out.exists()
+
+
 def test_dsec_flow_gt_checked_before_anything_is_written(sim, tmp_path, capsys):
     """A GT file without flow_dist, or of another sensor size, or missing: refused with nothing written (events.h5
     and rectify_map.h5 were written first, and a missing file was a traceback)."""
