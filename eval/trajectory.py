@@ -6,7 +6,8 @@ A result file (:mod:`cmax.result_file`) with ``angular_velocity_rad_per_s`` (K, 
 body velocities over the window (:func:`cmax.se3.twist_to_pose`, as :mod:`eval.evaluate` scores it).
 :func:`trajectory_from_result` chains the
 windows that follow each other (a window starting where the previous one ended, within ``tol_s``;
-overlapping windows are skipped; after a gap or a flagged window the chain restarts from the GT pose)
+overlapping windows are skipped, flagged or not; after a gap or a flagged window the chain would have taken, it
+restarts from the GT pose)
 from the GT pose at the first window's start. A window the solver found no motion in (``no_motion``,
 ``no_motion_depth``: :data:`STILL_STATUSES`) is a step of its own without translation: "no motion" is the
 solver's estimate there, right or wrong, and restarting from the GT pose would hand the chain the truth
@@ -99,11 +100,11 @@ def trajectory_from_result(result_path: str | os.PathLike, gt_path: str | os.Pat
         w_k, v_k = (w_all[k], np.zeros(3)) if still else (w_all[k], v_all[k])
         ok = (still or res.status[k] == "ok") and np.all(np.isfinite(w_k)) and np.all(np.isfinite(v_k))
         pair = gt_pose_pair(pts, poses, finite, t0, t1) if ok and pts[0] <= t0 and t1 <= pts[-1] else None
+        if last_t1 is not None and t0 < last_t1 - tol_s:
+            continue  # overlaps the previous window (flagged or not, the chain skips it)
         if pair is None:  # (flagged, outside the GT poses, or no GT pose there: NaN in the GT file)
             last_t1 = None  # the chain restarts after this window
             continue
-        if last_t1 is not None and t0 < last_t1 - tol_s:
-            continue  # overlaps the previous window
         T0, T1 = pair
         if last_t1 is None or abs(t0 - last_t1) > tol_s:
             T_est = T0.copy()

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from cmax.mvsec import MvsecData
-from cmax.result_file import ResultWriter, WindowRecord
+from cmax.result_file import ResultWriter, WindowRecord, read_result
 from cmax.se3 import pose_to_twist
 from eval.metrics import pose_at, relative_pose
 from eval.mvsec_gt import MvsecGT
@@ -25,9 +25,9 @@ def seq(tmp_path_factory):
 
 
 def _gt_result(seq, path, v_scale=1.0, flag=(), w_noise=0.0, keys=("angular_velocity_rad_per_s", "linear_velocity"),
-               flag_status="error: test", attrs=None, override=None):
+               flag_status="error: test", attrs=None, override=None, dt=1):
     with MvsecData(seq["data"], "left") as d:
-        windows, size = d.frame_windows(1), d.sensor_size
+        windows, size = d.frame_windows(dt), d.sensor_size
     gt = MvsecGT(seq["gt"])
     pts, poses = gt.pose_ts, gt.poses()
     rng = np.random.default_rng(0)
@@ -72,6 +72,41 @@ def test_gt_velocities_give_the_gt_trajectory(seq, tmp_path):
         trajectory_from_result(_gt_result(seq, tmp_path / "d.h5", keys=("angular_velocity_rad_per_s",)), seq["gt"])
     with pytest.raises(ValueError, match="scale must be one of"):
         trajectory_from_result(tmp_path / "a.h5", seq["gt"], "meters")
+
+
+def test_a_flagged_window_the_chain_skips_does_not_restart_it(seq, tmp_path):
+    """Overlapping windows (dt = 2 frames, step 1): the chain takes windows 0, 2, 4, ... and skips the odd ones. A
+    flagged odd window, which the chain skips anyway, restarted the chain from the GT pose at the next window (the
+    truth handed to the estimate, its drift lost); a flagged even one breaks it. Against a naive composition of the
+    chained windows' SE(3) steps (scipy's matrix exponential of the twists) from the first window's GT pose."""
+    from scipy.linalg import expm
+
+    def step(w, v, dt):
+        xi = np.zeros((4, 4))
+        xi[:3, :3] = [[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]]
+        xi[:3, 3] = v
+        return expm(dt * xi)
+
+    path = _gt_result(seq, tmp_path / "o.h5", v_scale=2.0, flag=(3,), dt=2)  # (twice the GT speed: a drift)
+    res = read_result(path, load_flow=False)
+    gt = MvsecGT(seq["gt"])
+    pts, poses = gt.pose_ts, gt.poses()
+    assert len(res) >= 8
+    w, v = res.extras["angular_velocity_rad_per_s"], res.extras["linear_velocity"]
+    T = pose_at(pts, poses, res.t0_s[0])
+    naive = [T[:3, 3]]
+    for k in range(0, len(res), 2):  # windows 0, 2, 4, ...: each starts where the one before ended
+        T = T @ step(w[k], v[k], res.t1_s[k] - res.t0_s[k])
+        naive.append(T[:3, 3])
+    gt_xyz, est_xyz, ts = trajectory_from_result(path, seq["gt"])
+    np.testing.assert_allclose(ts, np.append(res.t0_s[0], res.t1_s[0::2]), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(est_xyz, naive, rtol=0, atol=1e-9)
+    assert np.abs(est_xyz[-1] - gt_xyz[-1]).max() > 0.1  # (the drift shows)
+    # a flagged window of the chain breaks it: restarted from the GT pose at the next window that starts a chain
+    g2, e2, t2 = trajectory_from_result(_gt_result(seq, tmp_path / "e.h5", v_scale=2.0, flag=(4,), dt=2), seq["gt"])
+    restart = int(np.flatnonzero(np.isclose(t2, res.t0_s[5], rtol=0, atol=1e-9))[0])
+    assert restart == 3  # (the start, the ends of windows 0 and 2, then window 5's start)
+    np.testing.assert_allclose(e2[restart], g2[restart], rtol=0, atol=1e-12)
 
 
 def test_a_still_window_keeps_its_rotation(seq, tmp_path):
