@@ -2191,6 +2191,12 @@ def _run_convert(args) -> int:
     from eval.export import ExportError, convert
 
     out = Path(args.out)
+    # (a file where a folder is named, or a folder where the events.h5 is, was an OSError after the whole sequence
+    # was converted, or one naming neither the option nor what to do)
+    if args.to == "dsec" and out.suffix.lower() in (".h5", ".hdf5"):
+        _out_file(out, example="events.h5")
+    else:
+        _out_folder(out)
     if args.to == "ecd":
         targets = [out / n for n in ("events.txt", "calib.txt", "imu.txt", "groundtruth.txt")]
     else:

@@ -165,6 +165,26 @@ def test_a_calibration_that_cannot_be_read_is_a_one_line_error(sim, tmp_path, ca
         assert not out.exists()
 
 
+def test_an_out_that_cannot_be_written_is_refused_before_the_conversion(sim, tmp_path, capsys):
+    """--out naming a file where a folder is written (--to ecd, --to dsec with a folder), or a folder where the
+    events.h5 is (--to dsec --out X.h5): refused before anything is converted, naming --out (an OSError "File
+    exists" or, for the folder, "Is a directory" once the whole sequence had been converted)."""
+    a_file = tmp_path / "a_file"
+    a_file.write_text("not a folder\n")
+    (tmp_path / "folder.h5").mkdir()
+    for to, out, extra, says in (("ecd", a_file, [], f"--out {a_file} is a file"),
+                                 ("dsec", a_file, [], f"--out {a_file} is a file"),
+                                 ("dsec", a_file / "events.h5", [],
+                                  f"--out {a_file / 'events.h5'}: {a_file} is a file"),
+                                 ("dsec", tmp_path / "folder.h5", ["--overwrite"],
+                                  f"--out {tmp_path / 'folder.h5'} is a folder")):
+        rc = main(["convert", str(sim["data"]), "--to", to, "--out", str(out), *extra])
+        err = capsys.readouterr().err
+        assert rc == 2 and says in err, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a_file", "folder.h5"]  # (nothing written, no temporary)
+    assert not any((tmp_path / "folder.h5").iterdir())
+
+
 def test_dsec_flow_gt_checked_before_anything_is_written(sim, tmp_path, capsys):
     """A GT file without flow_dist, or of another sensor size, or missing: refused with nothing written (events.h5
     and rectify_map.h5 were written first, and a missing file was a traceback)."""
