@@ -71,9 +71,9 @@ def export_ecd(data_path, out_dir, gt_path=None, calib=None, camera: str = "left
     # (the calibration and the poses checked before anything is written)
     line = None if calib is None else _calib_txt_line(calib, camera)
     poses = _tum_rows(gt_path) if gt_path is not None else None
-    out.mkdir(parents=True, exist_ok=True)
     written = []
     with MvsecData(data_path, camera) as data:
+        out.mkdir(parents=True, exist_ok=True)  # (the file and its camera opened first: a refusal leaves no folder)
         with atomic_path(out / "events.txt") as tmp, open(tmp, "w", encoding="utf-8") as fh:
             try:
                 for ev in _chunks(data):

@@ -185,6 +185,19 @@ def test_an_out_that_cannot_be_written_is_refused_before_the_conversion(sim, tmp
     assert not any((tmp_path / "folder.h5").iterdir())
 
 
+def test_a_camera_the_file_lacks_leaves_no_folder(tmp_path, capsys):
+    """--camera right of a file with the left camera only: refused, and no (empty) ECD folder left behind (it was
+    made before the file was opened)."""
+    from tests.scripts.test_cli import _mvsec
+
+    data, _ = _mvsec(tmp_path)
+    for to in ("ecd", "dsec"):
+        out = tmp_path / f"{to}_right"
+        assert main(["convert", str(data), "--to", to, "--out", str(out), "--camera", "right"]) == 2
+        assert "camera 'right' absent" in capsys.readouterr().err
+        assert not out.exists()
+
+
 def test_dsec_flow_gt_checked_before_anything_is_written(sim, tmp_path, capsys):
     """A GT file without flow_dist, or of another sensor size, or missing: refused with nothing written (events.h5
     and rectify_map.h5 were written first, and a missing file was a traceback)."""
