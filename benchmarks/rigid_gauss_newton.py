@@ -37,7 +37,7 @@ from numba import njit
 
 from cmax.egomotion import EgomotionSolver
 from cmax.loss_kernels import _cell, _corner, _splat_pass
-from cmax.motion_models import RigidField
+from cmax.motion_models import RigidField, _rigid_event_flow
 from cmax.patch_model import PatchGrid
 from cmax.se3 import twist_to_pose
 from cmax.smoothness import charbonnier_smoothness
@@ -59,17 +59,7 @@ def _gn_kernel(x, y, tau, pol, bu, bv, au, av, idx, wts, w, vel, rho, scale, tau
     rr = np.empty(n)
     aa = np.empty(n)
     bb = np.empty(n)
-    for i in range(n):
-        ri = 0.0
-        for j in range(k):
-            ri += wts[i, j] * rho[idx[i, j]]
-        a = au[i, 0] * vel[0] + au[i, 1] * vel[1] + au[i, 2] * vel[2]
-        b = av[i, 0] * vel[0] + av[i, 1] * vel[1] + av[i, 2] * vel[2]
-        u[i] = scale * (bu[i, 0] * w[0] + bu[i, 1] * w[1] + bu[i, 2] * w[2] + ri * a)
-        v[i] = scale * (bv[i, 0] * w[0] + bv[i, 1] * w[1] + bv[i, 2] * w[2] + ri * b)
-        rr[i] = ri
-        aa[i] = a
-        bb[i] = b
+    _rigid_event_flow(bu, bv, au, av, idx, wts, w, vel, rho, scale, u, v, rr, aa, bb)
     qs = np.empty(n, np.int64)
     fxs = np.empty(n)
     fys = np.empty(n)

@@ -142,12 +142,11 @@ class RigidField:
 
 
 @njit(cache=True, error_model="numpy")
-def _rigid_loss_kernel(x, y, tau, pol, bu, bv, au, av, idx, wts, w, vel, rho, scale, tau_refs, height, width, eps,
-                       normalize, s1, st, touched, u, v, gu, gv, r, tu, tv, losses, counts, gw, gvel, grho):
-    """Rigid flow (times ``scale``), the timestamp loss and the chain rule onto (w, v, rho) in one call."""
-    n = x.shape[0]
+def _rigid_event_flow(bu, bv, au, av, idx, wts, w, vel, rho, scale, u, v, r, tu, tv):
+    """Every event's rigid flow ``(u, v)`` times ``scale``, and its inverse depth ``r`` and translational basis
+    ``(tu, tv) = (au . vel, av . vel)`` (kept for the chain rule), into the given arrays."""
     k = idx.shape[1]
-    for i in range(n):
+    for i in range(bu.shape[0]):
         ri = 0.0
         for j in range(k):
             ri += wts[i, j] * rho[idx[i, j]]
@@ -158,6 +157,15 @@ def _rigid_loss_kernel(x, y, tau, pol, bu, bv, au, av, idx, wts, w, vel, rho, sc
         r[i] = ri
         tu[i] = a
         tv[i] = b
+
+
+@njit(cache=True, error_model="numpy")
+def _rigid_loss_kernel(x, y, tau, pol, bu, bv, au, av, idx, wts, w, vel, rho, scale, tau_refs, height, width, eps,
+                       normalize, s1, st, touched, u, v, gu, gv, r, tu, tv, losses, counts, gw, gvel, grho):
+    """Rigid flow (times ``scale``), the timestamp loss and the chain rule onto (w, v, rho) in one call."""
+    n = x.shape[0]
+    k = idx.shape[1]
+    _rigid_event_flow(bu, bv, au, av, idx, wts, w, vel, rho, scale, u, v, r, tu, tv)
     total = _ts_loss_kernel(x, y, tau, pol, u, v, tau_refs, height, width, eps, normalize, True, s1, st,
                             touched, gu, gv, losses, counts)
     for c in range(3):
