@@ -4,7 +4,6 @@ colour-wheel inset, the error map, trajectories, bad shapes."""
 from __future__ import annotations
 
 import dataclasses
-from pathlib import Path
 
 import matplotlib
 
@@ -26,6 +25,7 @@ from eval.figures import (  # noqa: E402
     save_trajectory_figure,
     save_window_figure,
 )
+from tests.eval._figures import image_values, saved_figures  # noqa: E402
 
 H, W = 24, 32
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -73,24 +73,18 @@ def test_inset_and_fixed_scale():
 
 def test_window_figure_png_and_error_map(tmp_path, monkeypatch):
     gt, pred, count = flows()
-    captured = {}
     import eval.figures as figmod
 
-    real = figmod.save_figure_png
-
-    def spy(fig, path, dpi=110):
-        captured["axes"] = fig.axes
-        captured["ee"] = np.ma.filled(fig.axes[3].images[0].get_array().astype(float), np.nan)
-        return real(fig, path, dpi)
-
-    monkeypatch.setattr(figmod, "save_figure_png", spy)
+    saved = saved_figures(monkeypatch, figmod)
     path = save_window_figure(tmp_path / "w.png", gt, pred, count, count > 0, title="t")
     check_png(path)
+    axes = saved["w.png"]
+    shown = image_values(axes[3])
     ee = np.sqrt(((pred - gt) ** 2).sum(0))
-    np.testing.assert_allclose(captured["ee"][count > 0], ee[count > 0])
-    assert np.all(np.isnan(captured["ee"][count == 0]))
-    assert "AEE" in captured["axes"][3].get_title()
-    assert f"{ee[count > 0].mean():.3f}" in captured["axes"][3].get_title()
+    np.testing.assert_allclose(shown[count > 0], ee[count > 0])
+    assert np.all(np.isnan(shown[count == 0]))
+    assert "AEE" in axes[3].get_title()
+    assert f"{ee[count > 0].mean():.3f}" in axes[3].get_title()
 
 
 def test_flow_error_figure_shows_the_valid_pixels_error(tmp_path, monkeypatch):
@@ -100,25 +94,19 @@ def test_flow_error_figure_shows_the_valid_pixels_error(tmp_path, monkeypatch):
 
     gt, pred, count = flows()
     valid = count > 0
-    captured = {}
     import eval.figures as figmod
 
-    real = figmod.save_figure_png
-
-    def spy(fig, path, dpi=110):
-        captured["axes"] = fig.axes
-        captured["ee"] = np.ma.filled(fig.axes[2].images[0].get_array().astype(float), np.nan)
-        captured["pred"] = np.asarray(fig.axes[1].images[0].get_array())
-        return real(fig, path, dpi)
-
-    monkeypatch.setattr(figmod, "save_figure_png", spy)
+    saved = saved_figures(monkeypatch, figmod)
     check_png(save_flow_error_figure(tmp_path / "e.png", gt, pred, valid, title="t"))
+    axes = saved["e.png"]
+    shown = image_values(axes[2])
     ee = np.sqrt(((pred - gt) ** 2).sum(0))
-    np.testing.assert_allclose(captured["ee"][valid], ee[valid])
-    assert np.all(np.isnan(captured["ee"][~valid]))
-    assert f"EPE {ee[valid].mean():.3f} px over {int(valid.sum())} px" in captured["axes"][2].get_title()
+    np.testing.assert_allclose(shown[valid], ee[valid])
+    assert np.all(np.isnan(shown[~valid]))
+    assert f"EPE {ee[valid].mean():.3f} px over {int(valid.sum())} px" in axes[2].get_title()
     moving = np.hypot(*pred) > 0
-    assert np.all(captured["pred"][moving & ~valid].max(axis=-1) > 0)  # (not blacked out where the GT is invalid)
+    rgb = np.asarray(axes[1].images[0].get_array())
+    assert np.all(rgb[moving & ~valid].max(axis=-1) > 0)  # (not blacked out where the GT is invalid)
     with pytest.raises(FigureError, match="valid"):
         save_flow_error_figure(tmp_path / "x.png", gt, pred, valid[:-1])
 
@@ -173,23 +161,16 @@ def test_depth_figure_error_panel(tmp_path, monkeypatch):
     gt[0, :5] = np.nan  # no GT there
     pred = gt + rng.normal(0, 0.5, (H, W))
     events = rng.random((H, W)) < 0.5
-    captured = {}
     import eval.figures as figmod
 
-    real = figmod.save_figure_png
-
-    def spy(fig, path, dpi=110):
-        captured["err"] = np.ma.filled(fig.axes[2].images[0].get_array().astype(float), np.nan)
-        captured["title"] = fig.axes[2].get_title()
-        return real(fig, path, dpi)
-
-    monkeypatch.setattr(figmod, "save_figure_png", spy)
+    saved = saved_figures(monkeypatch, figmod)
     check_png(save_depth_figure(tmp_path / "d.png", gt, pred, events, max_depth_m=30.0, title="t"))
+    err = image_values(saved["d.png"][2])
     with np.errstate(invalid="ignore"):
         shown = events & np.isfinite(gt) & (gt < 30.0)
-    np.testing.assert_allclose(captured["err"][shown], np.abs(gt - pred)[shown])
-    assert np.all(np.isnan(captured["err"][~shown]))
-    assert f"{np.abs(gt - pred)[shown].mean():.3f}" in captured["title"]
+    np.testing.assert_allclose(err[shown], np.abs(gt - pred)[shown])
+    assert np.all(np.isnan(err[~shown]))
+    assert f"{np.abs(gt - pred)[shown].mean():.3f}" in saved["d.png"][2].get_title()
     with pytest.raises(FigureError, match="one shape"):
         save_depth_figure(tmp_path / "x.png", gt, pred[:-1], events)
     with pytest.raises(FigureError, match="max_depth_m"):
@@ -378,14 +359,7 @@ def test_error_maps_tell_zero_error_from_pixels_not_evaluated(tmp_path, monkeypa
     evaluated pixel without error is not taken for one outside the mask (flow and depth error maps)."""
     import eval.figures as figmod
 
-    captured = {}
-    real = figmod.save_figure_png
-
-    def spy(fig, path, dpi=110):
-        captured[Path(path).name] = fig.axes
-        return real(fig, path, dpi)
-
-    monkeypatch.setattr(figmod, "save_figure_png", spy)
+    captured = saved_figures(monkeypatch, figmod)
     gt, pred, _ = flows()
     pred[:, :, : W // 2] = gt[:, :, : W // 2]  # exact on the left half
     mask = np.zeros((H, W), bool)
@@ -409,14 +383,7 @@ def test_error_colour_bars_show_that_larger_errors_are_clipped(tmp_path, monkeyp
     colour, and the colour bar says so with an arrow ("max"); a scale that holds every error has none."""
     import eval.figures as figmod
 
-    captured = {}
-    real = figmod.save_figure_png
-
-    def spy(fig, path, dpi=110):
-        captured[Path(path).name] = fig.axes
-        return real(fig, path, dpi)
-
-    monkeypatch.setattr(figmod, "save_figure_png", spy)
+    captured = saved_figures(monkeypatch, figmod)
     gt, pred, _ = flows()
     count = np.ones((H, W))
     ee = np.sqrt(((pred - gt) ** 2).sum(0))
@@ -439,14 +406,7 @@ def test_depth_at_infinity_is_drawn_beyond_the_scale(tmp_path, monkeypatch):
     scale's top (white, as depths past it), not in the "no value" black of pixels without events."""
     import eval.figures as figmod
 
-    captured = {}
-    real = figmod.save_figure_png
-
-    def spy(fig, path, dpi=110):
-        captured["axes"] = fig.axes
-        return real(fig, path, dpi)
-
-    monkeypatch.setattr(figmod, "save_figure_png", spy)
+    saved = saved_figures(monkeypatch, figmod)
     gt = np.full((H, W), 10.0)
     pred = gt.copy()
     pred[0, 0] = np.inf
@@ -454,7 +414,7 @@ def test_depth_at_infinity_is_drawn_beyond_the_scale(tmp_path, monkeypatch):
     events = np.ones((H, W), bool)
     events[-1, -1] = False  # no events: no value
     save_depth_figure(tmp_path / "d.png", gt, pred, events, max_depth_m=30.0)
-    rgba = _rgba(captured["axes"][1].images[0])
+    rgba = _rgba(saved["d.png"][1].images[0])
     np.testing.assert_allclose(rgba[0, 0], rgba[0, 1])  # (black before, as the pixel without events)
     np.testing.assert_allclose(rgba[0, 0, :3], [1.0, 1.0, 1.0])
     np.testing.assert_allclose(rgba[-1, -1, :3], [0.0, 0.0, 0.0])
@@ -482,20 +442,13 @@ def test_a_flow_without_value_on_shown_pixels_is_grey_not_black(tmp_path, monkey
     flow_panel(ax, gt, count > 0, max_flow=3.0, title="GT")
     assert ax.get_title() == "GT"  # (no note without such pixels)
     plt.close(fig)
-    captured = {}
-    real = figmod.save_figure_png
-
-    def spy(fig, path, dpi=110):
-        captured["title"] = fig.axes[0].get_title()
-        return real(fig, path, dpi)
-
-    monkeypatch.setattr(figmod, "save_figure_png", spy)
+    saved = saved_figures(monkeypatch, figmod)
     save_flow_figure(tmp_path / "f.png", pred, count > 0, title="flow")
-    assert captured["title"].endswith("(grey: no flow)")
+    assert saved["f.png"][0].get_title().endswith("(grey: no flow)")
     right = np.zeros((H, W), bool)
     right[:, 8:] = True
     save_flow_figure(tmp_path / "g.png", pred, right, title="flow")  # (its NaN pixels not shown)
-    assert "grey" not in captured["title"]
+    assert "grey" not in saved["g.png"][0].get_title()
 
 
 def test_window_figure_draws_pixels_without_gt_grey_not_as_zero_flow(tmp_path, monkeypatch):
@@ -503,24 +456,17 @@ def test_window_figure_draws_pixels_without_gt_grey_not_as_zero_flow(tmp_path, m
     draws it grey and says so, not white, the colour of a still scene."""
     import eval.figures as figmod
 
-    captured = {}
-    real = figmod.save_figure_png
-
-    def spy(fig, path, dpi=110):
-        captured["axes"] = fig.axes
-        return real(fig, path, dpi)
-
-    monkeypatch.setattr(figmod, "save_figure_png", spy)
+    saved = saved_figures(monkeypatch, figmod)
     gt, pred, _ = flows()
     gt[:, H // 2:] = 0.0  # no GT on the bottom half (the car hood of the outdoor sequences)
     count = np.ones((H, W))
     save_window_figure(tmp_path / "w.png", gt, pred, count)
-    rgb = np.asarray(captured["axes"][1].images[0].get_array())
+    rgb = np.asarray(saved["w.png"][1].images[0].get_array())
     grey = np.rint(255 * np.asarray(matplotlib.colors.to_rgb(figmod.NOT_EVALUATED)))
     assert np.all(rgb[H // 2:] == grey)  # (white, 255, before)
     scale = float(np.hypot(2.0, -1.0))  # the 99th percentile of the GT there is
     np.testing.assert_array_equal(rgb[: H // 2], flow_to_rgb(gt, max_flow=scale)[: H // 2])
-    assert captured["axes"][1].get_title().startswith("GT flow (pixels with events) (grey: no GT)\n")
+    assert saved["w.png"][1].get_title().startswith("GT flow (pixels with events) (grey: no GT)\n")
 
 
 def test_flow_panels_of_one_scale_name_their_full_saturation(tmp_path, monkeypatch):
@@ -529,24 +475,17 @@ def test_flow_panels_of_one_scale_name_their_full_saturation(tmp_path, monkeypat
     import eval.figures as figmod
     from eval.figures import save_flow_error_figure
 
-    captured = {}
-    real = figmod.save_figure_png
-
-    def spy(fig, path, dpi=110):
-        captured[Path(path).name] = [ax.get_title() for ax in fig.axes]
-        return real(fig, path, dpi)
-
-    monkeypatch.setattr(figmod, "save_figure_png", spy)
+    saved = saved_figures(monkeypatch, figmod)
     gt, pred, count = flows()
     gt[0, :, :3] = 9.0  # a longer part: the scale is the 99th percentile of the GT shown
     has = count > 0
     expect = float(np.percentile(np.hypot(gt[0], gt[1])[has], 99))
     save_window_figure(tmp_path / "w.png", gt, pred, count)
-    for title in captured["w.png"][1:3]:
-        assert title.endswith(f"\nfull saturation at {expect:.3g} px")
+    for ax in saved["w.png"][1:3]:
+        assert ax.get_title().endswith(f"\nfull saturation at {expect:.3g} px")
     save_flow_error_figure(tmp_path / "e.png", gt, pred, has)
-    for title in captured["e.png"][:2]:
-        assert title.endswith(f"\nfull saturation at {expect:.3g} px")
+    for ax in saved["e.png"][:2]:
+        assert ax.get_title().endswith(f"\nfull saturation at {expect:.3g} px")
 
 
 def test_egomotion_errors_legends_cover_no_curve(tmp_path, monkeypatch):

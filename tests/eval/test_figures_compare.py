@@ -14,6 +14,7 @@ from cmax.result_file import ResultWriter, WindowRecord  # noqa: E402
 from eval.colors import flow_to_rgb  # noqa: E402
 from eval.flow_gt import propagate_flow_gt  # noqa: E402
 from eval.mvsec_gt import MvsecGT  # noqa: E402
+from tests.eval._figures import saved_figures  # noqa: E402
 from tests.learned._egodepth_data import small_stereo_sequence  # noqa: E402
 
 
@@ -36,17 +37,11 @@ def test_the_gt_panel_draws_pixels_without_gt_grey(seq, tmp_path, monkeypatch):
     import eval.figures as figmod
     import eval.figures_compare as compare
 
-    captured = {}
-    real = compare.save_figure_png
-
-    def spy(fig, path, dpi=110):
-        captured["axes"] = fig.axes
-        return real(fig, path, dpi)
-
-    monkeypatch.setattr(compare, "save_figure_png", spy)
+    saved = saved_figures(monkeypatch, compare)
     result, windows = _zero_flow_result(seq, tmp_path / "zero.h5")
     k = 2
     compare.save_comparison_figure(tmp_path / "c.png", seq["data"], seq["gt"], {"zero": result}, window=k)
+    axes = saved["c.png"]
     t0, t1 = windows[k][:2]
     with MvsecGT(seq["gt"]) as gt_file:
         gt, valid = propagate_flow_gt(np.asarray(gt_file.flow_dist_ts), gt_file.flow_dist, t0, t1)
@@ -57,15 +52,15 @@ def test_the_gt_panel_draws_pixels_without_gt_grey(seq, tmp_path, monkeypatch):
     no_gt = has & ~(valid & (np.hypot(gt[0], gt[1]) > 0))
     with_gt = has & ~no_gt
     assert no_gt.sum() >= 5 and with_gt.sum() > 100  # (events where the GT is zero: 8 of this seed)
-    rgb = np.asarray(captured["axes"][1].images[0].get_array())
+    rgb = np.asarray(axes[1].images[0].get_array())
     grey = np.rint(255 * np.asarray(matplotlib.colors.to_rgb(figmod.NOT_EVALUATED)))
     assert np.all(rgb[no_gt] == grey)  # (white where the GT is zero before)
     scale = float(np.percentile(np.hypot(gt[0], gt[1])[with_gt], 99))
     np.testing.assert_array_equal(rgb[with_gt], flow_to_rgb(gt, max_flow=scale)[with_gt])
-    assert captured["axes"][0].get_title() == f"events ({len(ev)}), log(1 + count)"  # (its scale unsaid before)
-    assert captured["axes"][1].get_title() == f"ground truth (grey: no GT)\nfull saturation at {scale:.3g} px"
-    assert captured["axes"][2].get_title().endswith(f"\nfull saturation at {scale:.3g} px")
-    assert np.all(np.asarray(captured["axes"][2].images[0].get_array())[has] == 255)  # zero flow: white
+    assert axes[0].get_title() == f"events ({len(ev)}), log(1 + count)"  # (its scale unsaid before)
+    assert axes[1].get_title() == f"ground truth (grey: no GT)\nfull saturation at {scale:.3g} px"
+    assert axes[2].get_title().endswith(f"\nfull saturation at {scale:.3g} px")
+    assert np.all(np.asarray(axes[2].images[0].get_array())[has] == 255)  # zero flow: white
 
 
 def test_the_default_window_lies_inside_a_given_section(seq, tmp_path, monkeypatch):
@@ -74,14 +69,7 @@ def test_the_default_window_lies_inside_a_given_section(seq, tmp_path, monkeypat
     import eval.figures_compare as compare
     from eval.figures import FigureError
 
-    titles = []
-    real = compare.save_figure_png
-
-    def spy(fig, path, dpi=110):
-        titles.append(fig._suptitle.get_text())
-        return real(fig, path, dpi)
-
-    monkeypatch.setattr(compare, "save_figure_png", spy)
+    saved = saved_figures(monkeypatch, compare)
     result, windows = _zero_flow_result(seq, tmp_path / "zero.h5")
     with MvsecGT(seq["gt"]) as gt_file:
         ts = np.asarray(gt_file.flow_dist_ts)
@@ -91,6 +79,7 @@ def test_the_default_window_lies_inside_a_given_section(seq, tmp_path, monkeypat
     section = (windows[inside[0]][0], windows[inside[-1]][1])
     compare.save_comparison_figure(tmp_path / "a.png", seq["data"], seq["gt"], {"zero": result})
     compare.save_comparison_figure(tmp_path / "b.png", seq["data"], seq["gt"], {"zero": result}, section=section)
+    titles = [saved[name][0].figure._suptitle.get_text() for name in ("a.png", "b.png")]
     k = covered[len(covered) // 2]
     assert k not in inside and titles[0].startswith(f"window {k}: ")
     t0, t1 = windows[inside[1]][:2]

@@ -1,0 +1,26 @@
+"""Shared by the figure tests: the figures a module saves, kept for their tests to read."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+
+def saved_figures(monkeypatch, module) -> dict:
+    """The figures ``module.save_figure_png`` saves from now on (the PNGs are still written), by file name: each
+    one's axes, which keep their images, titles, legends and colour bars after the figure is saved."""
+    saved = {}
+    real = module.save_figure_png
+
+    def spy(fig, path, dpi=110):
+        saved[Path(path).name] = fig.axes
+        return real(fig, path, dpi)
+
+    monkeypatch.setattr(module, "save_figure_png", spy)
+    return saved
+
+
+def image_values(ax) -> np.ndarray:
+    """The values an axes' first image shows, float, NaN where masked."""
+    return np.ma.filled(ax.images[0].get_array().astype(float), np.nan)
