@@ -11,7 +11,10 @@ key                    shape, dtype           meaning
 ``loss_after``         (K,) float64           the loss at the solution (NaN if not solved)
 ``seconds``            (K,) float64           solver time for the window [s]
 ``iterations``         (K,) int64             optimizer iterations
-``num_events``         (K,) int64             events in the window
+``num_events``         (K,) int64             events the window was solved on: its own range, or with
+                                              ``min_window_events`` (:mod:`cmax.driver`) the longer range
+                                              centred on it (the learned predictors: its own range; their
+                                              input's count is the extra ``input_num_events``)
 ``status``             (K,) UTF-8 strings     ``ok``, or a short reason: ``too_few_events``,
                                               ``zero_duration``, ``error: <Type>: <message>``, ...
 ``event_i0/_i1``       (K,) int64             the window's event index range in the input (optional)
