@@ -18,8 +18,9 @@ events, so ``tau = (t - t0) / (t1 - t0)`` of the kept events matches the volume'
 A sample (dict): ``volume`` (B, h, w) float32; ``x``, ``y`` (n,) float32 crop coordinates; ``tau``
 (n,) float32; ``pol`` (n,) int64 channel (0 positive, 1 negative: the loss op's convention); ``p``
 (n,) int8 polarity +-1; ``t0_s``, ``t1_s`` float (absolute seconds); ``crop_origin`` (x0, y0) int64;
-``file_index``, ``start`` ints. :func:`collate_event_windows` concatenates the events of a batch and
-adds ``offsets`` (B + 1,), the layout the loss op expects.
+``flipped`` (2,) bool (mirrored in x, in y: ``random_flip``); ``file_index``, ``start`` ints; with
+``teacher_files`` also ``teacher`` (2, h, w) float32. :func:`collate_event_windows` concatenates the events of a
+batch and adds ``offsets`` (B + 1,), the layout the loss op expects.
 
 Rectified events (``rectify_maps``: DSEC's ``rectify_map.h5`` of each ``events.h5``, ``cmax train --rectify-map``):
 a sample's N raw events are rectified first by :func:`eval.calibration.dsec_rectification`, the very function

@@ -267,7 +267,7 @@ def predict_events(checkpoint: str | os.PathLike, source, windows, out: str | os
             events to find each window's centre). windows: its windows (``(t0_s, t1_s, e0, e1)``).
         source_attrs: the input's result attributes (``source_file``, ``input_format``, ``windowing``, ...).
         rectify: raw events -> rectified events on an image of the sensor's size (DSEC's ``rectify_map.h5``:
-            ``cmax predict --rectify-map``, :func:`learned.dataset.dsec_rectification`), the flow then on the
+            ``cmax predict --rectify-map``, :func:`eval.calibration.dsec_rectification`), the flow then on the
             rectified grid; ``rectify_attrs`` say so. A checkpoint trained on rectified events (its config's
             ``rectify_maps``) without it, or one trained on raw events with it, is warned about
             (:func:`warn_rectification`).

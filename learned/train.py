@@ -221,7 +221,7 @@ class TrainConfig:
     :func:`eval.evaluate.evaluate_flow`, standard protocol, every window) after every checkpoint.
     ``rectify_maps`` (optional): one DSEC ``rectify_map.h5`` per data file (DSEC ``events.h5`` files, same order;
     ``cmax train --rectify-map``): the samples are rectified as ``cmax predict --rectify-map`` rectifies its inputs
-    (:func:`learned.dataset.dsec_rectification`); a resume compares the maps by content, and predict warns where a
+    (:func:`eval.calibration.dsec_rectification`); a resume compares the maps by content, and predict warns where a
     checkpoint trained so is fed raw events, or one trained on raw events rectified ones.
     """
 
