@@ -90,7 +90,8 @@ class EgomotionConfig:
         more evaluations for steps of 0.001-0.004 px); ``"lbfgsb"``: scipy's L-BFGS-B (the earlier
         default; its per-evaluation Python overhead was about 0.12 ms of a 0.4-0.6 ms evaluation).
     search_range_px, search_steps, roll_steps, search_max_events, search_scale: the rotation search grid
-        (``search_steps`` per pitch/yaw axis, ``roll_steps`` for roll; < 2 disables the search).
+        (``search_steps`` per pitch/yaw axis, ``search_steps`` < 2 disables the search; ``roll_steps`` for
+        roll, < 2: roll 0 only; each includes 0 where it is odd).
     min_events: fewer events (and always fewer than 2) -> ``too_few_events``. min_pixels: events on fewer
         distinct pixels -> ``too_few_pixels`` (a hot pixel or a line of them: no motion can be read from
         that, and the 6-DoF model's per-patch depths would otherwise spread such events apart and call it
@@ -372,14 +373,17 @@ class RotationSolver:
                                None, float("nan"), float("nan"), 0, 0, time.perf_counter() - start, status, n)
 
     def _search(self, win: _Window, counter) -> np.ndarray:
-        """Best angular velocity (rad per window) of the search grid (zero included)."""
+        """Best angular velocity (rad per window) of the search grid (zero included where ``search_steps`` is odd
+        and ``roll_steps`` odd or < 2)."""
         c = self.config
         cam = self.camera
         h, w = self.shape
         r = c.search_range_px
         a = np.linspace(-r, r, c.search_steps)
         corner = float(np.hypot(max(cam.cx, w - 1 - cam.cx) / cam.fx, max(cam.cy, h - 1 - cam.cy) / cam.fy))
-        roll = np.linspace(-r, r, max(c.roll_steps, 1)) / (0.5 * (cam.fx + cam.fy) * corner)
+        # (roll_steps < 2: roll 0 only; np.linspace(-r, r, 1) is -r, a roll in every candidate)
+        roll = (np.linspace(-r, r, c.roll_steps) if c.roll_steps >= 2 else np.zeros(1)) / (
+            0.5 * (cam.fx + cam.fy) * corner)
         cands = np.array([(py / cam.fy, -px / cam.fx, rz) for py in a for px in a for rz in roll])
         level, xs, ys = self._level(win, None, c.search_scale, c.search_max_events)
         field = RotationField(cam, xs, ys)

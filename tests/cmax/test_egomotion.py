@@ -138,6 +138,19 @@ def test_rotation_recovers_3d_rotation_from_zero_start():
                                   r2.angular_velocity_rad_per_s)
 
 
+@pytest.mark.parametrize("roll_steps", [0, 1])
+def test_roll_steps_under_two_search_pitch_and_yaw_only(roll_steps):
+    """``roll_steps`` < 2 leaves roll out of the search grid (roll 0); it searched roll = -search_range_px
+    alone (``np.linspace(-r, r, 1)``), so every candidate rolled the camera, zero motion included."""
+    w_true = np.array([0.03, -0.02, 0.0])  # pitch and yaw only (rad per window, window = 1 s)
+    ev = _field_window(rigid_flow_dense(CAM, w_true), seed=2)
+    solver = RotationSolver(CAM, EgomotionConfig(roll_steps=roll_steps))
+    best = solver._search(solver._prepare(ev, 0.0, 1.0), [0])
+    assert best[2] == 0.0
+    # the pitch / yaw grid still runs (a candidate off zero scores best on this window)
+    assert np.any(best[:2] != 0.0)
+
+
 # (rigid_init, bounds on the median and max direction error (deg), median w error (rad), median flow
 # AEE / mean flow), measured over dither seeds 0-4 on the box scene below.
 # One solve is a draw, and the objective's own minimum (L-BFGS started at the true motion ends there) is
