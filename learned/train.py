@@ -217,7 +217,8 @@ class TrainConfig:
     each against 0.55 s for one alone: give each of several concurrent runs its share of the cores).
     Validation (optional): with ``val_data`` (a ``*_data.hdf5``) and ``val_gt``
     (its ``*_gt.hdf5``, e.g. a simulated sequence), the AEE over windows of ``val_dt`` frames
-    (:func:`learned.predict.predict` with ``val_num_events`` events, default ``num_events``, then
+    (:func:`learned.predict.predict` with ``val_num_events`` events, default ``num_events``, on the region
+    ``val_region``, default ``"full"`` (the whole sensor; ``"crop"``: the central crop, zero flow outside), then
     :func:`eval.evaluate.evaluate_flow`, standard protocol, every window) after every checkpoint.
     ``rectify_maps`` (optional): one DSEC ``rectify_map.h5`` per data file (DSEC ``events.h5`` files, same order;
     ``cmax train --rectify-map``): the samples are rectified as ``cmax predict --rectify-map`` rectifies its inputs
