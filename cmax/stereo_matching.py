@@ -8,13 +8,16 @@ For each integer disparity ``d = 0 .. max_disparity`` the cost is the normalised
 
     NCC_d(q) = sum_c cov_c / sqrt(sum_c var(a_c) * sum_c var(b_c, shifted by d)),
 
-over the ``(2 radius + 1)``-square window around ``q`` (clipped to the image; the right image is 0
-where ``x - d`` leaves it), the covariances and variances taken per channel (polarity) around that
-channel's window mean and summed over the channels. Windows that straddle a depth edge mix two
-disparities; the *shiftable window* (``shift_window`` > 1) gives each pixel the best correlation of
-any window within ``shift_window // 2`` pixels of it (a maximum filter of each cost slice), so that a
-pixel next to an edge can take a window lying on its own side (Bobick and Intille, IJCV 1999, the
-idea only). The best integer disparity is refined by a parabola through its two neighbours' costs.
+over the window of ``2 radius + 1`` rows and columns around ``q`` (``radius`` an int, or a (row radius,
+column radius) pair for a rectangle, as :class:`cmax.stereo.StereoEgomotionSolver`'s default 15 x 23 px;
+clipped to the image; the right image is 0 where ``x - d`` leaves it), the covariances and variances
+taken per channel (polarity) around that channel's window mean and summed over the channels. Windows
+that straddle a depth edge mix two disparities; the *shiftable window* (``shift_window`` > 1) gives
+each pixel the best correlation of any window within ``shift_window // 2`` pixels of it (a maximum
+filter of each cost slice; a (rows, columns) ``shift_window`` shifts by ``rows // 2`` and
+``columns // 2``), so that a pixel next to an edge can take a window lying on its own side (Bobick
+and Intille, IJCV 1999, the idea only). The best integer disparity is refined by a parabola through its
+two neighbours' costs.
 
 A pixel is *matched* where the best correlation is at least ``min_ncc``, the best disparity is not
 at either end of the range (a peak at the end is not a peak) and, with ``lr_tolerance`` (a left-right
