@@ -1560,8 +1560,9 @@ def _add_train(p: argparse.ArgumentParser) -> None:
                    help="MVSEC-format *_data.hdf5 file(s); the flow network also takes DSEC events.h5 files")
     p.add_argument("--out", required=True, metavar="RUN_DIR", help="run folder (checkpoint.pt, metrics.csv)")
     p.add_argument("--config", default=None, metavar="cfg.toml",
-                   help="TrainConfig fields (top level or a [train] table); default: the paper's defaults, or "
-                        "with --resume the run's own config.json")
+                   help="TrainConfig fields (top level or a [train] table); default: the paper's settings at "
+                        "quarter width (width = \"full\" is the paper's network), or with --resume the run's own "
+                        "config.json")
     p.add_argument("--resume", action="store_true", help="continue the run in RUN_DIR exactly")
     p.add_argument("--steps", type=int, default=None, metavar="N", help="total optimiser steps (overrides the config)")
     p.add_argument("--model", choices=("flow", "egodepth"), default="flow",
