@@ -271,7 +271,8 @@ class ResultWriter:
         _flatten("", self.attrs, flat)
         for key, value in flat.items():
             if key in ("format", "format_version", "attrs_json", "extra_keys"):
-                raise ResultFileError(f"attribute name {key!r} is reserved")
+                raise ResultFileError(f"{self.path}: attribute name {key!r} is reserved (the file's layout "
+                                      "attributes: format, format_version, attrs_json, extra_keys)")
             f.attrs[key] = value
 
     def write(self, k: int, record: WindowRecord) -> None:
@@ -605,7 +606,8 @@ def update_result(path: str | os.PathLike, extras=None, attrs: dict | None = Non
                 _flatten("", new, flat)
                 for key, value in flat.items():
                     if key in ("format", "format_version", "attrs_json", "extra_keys"):
-                        raise ResultFileError(f"attribute name {key!r} is reserved")
+                        raise ResultFileError(f"{path}: attribute name {key!r} is reserved (the file's layout "
+                                              "attributes: format, format_version, attrs_json, extra_keys)")
                     f.attrs[key] = value
         commit_temp(tmp, path)
     except BaseException:

@@ -219,6 +219,8 @@ def test_writer_errors_leave_nothing_behind(tmp_path):
         ResultWriter(path, 1, (H, W), extra_specs={"status": ((), float)})
     with pytest.raises(ResultFileError, match="cannot be stored"):
         ResultWriter(path, 1, (H, W), attrs={"f": object()})
+    with pytest.raises(ResultFileError, match=r"w\.h5: attribute name 'format' is reserved"):  # (names the file)
+        ResultWriter(path, 1, (H, W), attrs={"format": "mine"})
     assert list(tmp_path.iterdir()) == []
 
 

@@ -127,6 +127,9 @@ def test_update_result_checks_names_and_window_counts(tmp_path):
         update_result(path, {"status": np.zeros(6)})
     with pytest.raises(ResultFileError, match=r"extra array x has shape \(5,\), expected first dimension 6"):
         update_result(path, {"x": np.zeros(5)})
+    # a reserved attribute name is named with the file, as the docstring says of every reserved name
+    with pytest.raises(ResultFileError, match=r"r\.h5: attribute name 'format_version' is reserved"):
+        update_result(path, attrs={"format_version": 2})
     assert path.read_bytes() == before and not list(tmp_path.glob(".*.tmp"))  # nothing half-written
     update_result(path, {"x": np.arange(6.0)}, {"note": {"a": 1}})
     r = read_result(path)
