@@ -888,10 +888,13 @@ def train(config: TrainConfig, data_files: str | os.PathLike | Sequence[str | os
     """Train (or with ``resume=True`` continue training) a flow network; see the module docstring.
 
     Args:
-        config: the settings. data_files: MVSEC-format ``*_data.hdf5`` file(s) to train on.
+        config: the settings. data_files: MVSEC-format ``*_data.hdf5`` file(s) or DSEC ``events.h5`` files
+            (:func:`learned.dataset.open_event_file`) to train on.
         run_dir: folder for ``checkpoint.pt``, ``metrics.csv`` and ``config.json`` (created).
         resume: continue from ``run_dir/checkpoint.pt`` (its architecture and config must match
-            ``config``, except ``steps``, ``checkpoint_every``, ``num_workers`` and ``device``).
+            ``config``, except ``steps``, ``checkpoint_every``, ``num_workers``, ``device``, ``threads``, the
+            validation fields ``val_data``, ``val_gt``, ``val_dt``, ``val_num_events``, ``val_region``, and
+            ``init_checkpoint``: ``_RESUMABLE_CHANGES``).
         progress: a tqdm progress bar (the validation AEE after each checkpoint is printed either way).
         export: also write a weights-only copy of the final checkpoint there (:func:`export_checkpoint`),
             while the run folder is still locked: what is copied is the checkpoint this run wrote last, not one
