@@ -183,8 +183,24 @@ class EgomotionConfig:
         # the fields the solvers pass on to a PatchFlowConfig (the rotation levels' canvas, the flow start's patches)
         # held to its bounds here: past them its ValueError came when the solver was made (a traceback of cmax solve
         # --set canvas_margin_px=3000) or at every window (init_patch_size); every integer within int64
+        # the search grids too: search_steps = 100000 was taken, and would have scored 1e10 candidates
         check_field_types(self, {"canvas_margin_px": _UPPER_BOUNDS["canvas_margin_px"],
-                                 "init_patch_size": _UPPER_BOUNDS["patch_size"]})
+                                 "init_patch_size": _UPPER_BOUNDS["patch_size"],
+                                 "search_steps": (101, "rotations per pitch / yaw axis of the search grid, which "
+                                                       "scores search_steps^2 x roll_steps of them; the default is 5"),
+                                 "roll_steps": (101, "rolls of the search grid; the default is 3"),
+                                 "num_directions": (100000, "translation directions of the plane sweep; the default "
+                                                            "is 26"),
+                                 "init_directions": (100000, "directions of the rigid fit's first search; the "
+                                                             "default is 600")})
+        # (a negative count was taken as 0: the search without roll, or all events)
+        for name in ("search_steps", "roll_steps", "search_max_events", "sweep_max_events", "score_max_events",
+                     "sweep_min_events"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"EgomotionConfig.{name} must be >= 0, got {getattr(self, name)!r}")
+        for name in ("level_max_events", "rigid_max_events", "max_iter", "rigid_max_iter"):
+            if any(v < 0 for v in getattr(self, name)):
+                raise ValueError(f"EgomotionConfig.{name} must hold numbers >= 0, got {getattr(self, name)!r}")
         n = len(self.level_scales)
         if n < 1 or len(self.level_max_events) != n or len(self.max_iter) != n:
             raise ValueError("level_scales, level_max_events and max_iter need one entry per level")

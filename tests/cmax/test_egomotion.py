@@ -489,6 +489,25 @@ def test_config_holds_the_fields_it_passes_to_patch_flow_to_its_bounds():
     RotationSolver(cam, EgomotionConfig(canvas_margin_px=2048))  # (the bound itself: the solver is made)
 
 
+def test_config_bounds_the_search_grids_and_refuses_negative_counts():
+    """search_steps = 100000 was taken (a grid of 1e10 rotations to score) and a negative event count or roll_steps
+    taken as 0 (all events; roll 0): refused when the config is made, naming the field; the bounds are fine."""
+    for kw, message in (({"search_steps": 102}, r"EgomotionConfig.search_steps must be at most 101 \(rotations"),
+                        ({"roll_steps": 102}, r"EgomotionConfig.roll_steps must be at most 101"),
+                        ({"num_directions": 100001}, r"EgomotionConfig.num_directions must be at most 100000"),
+                        ({"init_directions": 100001}, r"EgomotionConfig.init_directions must be at most 100000"),
+                        ({"roll_steps": -1}, r"EgomotionConfig.roll_steps must be >= 0, got -1"),
+                        ({"search_max_events": -5}, r"EgomotionConfig.search_max_events must be >= 0"),
+                        ({"sweep_max_events": -1}, r"EgomotionConfig.sweep_max_events must be >= 0"),
+                        ({"score_max_events": -1}, r"EgomotionConfig.score_max_events must be >= 0"),
+                        ({"level_max_events": (3000, -1)}, r"EgomotionConfig.level_max_events must hold numbers >= 0"),
+                        ({"rigid_max_events": (-1, 0)}, r"EgomotionConfig.rigid_max_events must hold numbers >= 0")):
+        with pytest.raises(ValueError, match=message):
+            EgomotionConfig(**kw)
+    EgomotionConfig(search_steps=101, roll_steps=101, num_directions=100000, init_directions=100000,
+                    search_max_events=0, level_max_events=(0, 0))
+
+
 def test_config_integers_must_fit_64_bits():
     """An integer past int64 in any numeric field (a typo such as 2**70) was taken by EgomotionConfig: numba's
     OverflowError came in the solve, or h5py's when the result file's attributes were written after the whole
