@@ -52,7 +52,9 @@ while the timestamp loss trains alongside. The checkpoint kept for the demo
 
 A non-finite loss or gradient (or a NaN/inf flow given to the loss) stops the run with
 :class:`TrainingError` naming the step, before the optimiser step; the last good checkpoint is kept as it
-was.
+was. So does an optimiser step that leaves a weight, or Adam's moments, non-finite (a finite gradient past
+~1.8e19 squares to inf in float32: that weight then froze, silently, the inf written into every later
+checkpoint), before that step's row and checkpoint.
 
 Several processes (``torchrun --nproc_per_node K -m scripts.cli train ...``; :func:`init_distributed_from_env`
 joins the group, gloo on CPU, NCCL on GPUs): the network is wrapped in ``DistributedDataParallel``, each
@@ -910,7 +912,8 @@ def train(config: TrainConfig, data_files: str | os.PathLike | Sequence[str | os
         FileExistsError: ``run_dir`` already holds a checkpoint and ``resume`` is False.
         RunInUseError: another process is training in ``run_dir`` (:func:`run_lock`).
         CheckpointError: ``resume`` without a checkpoint, or one of another architecture / config.
-        TrainingError: a non-finite loss or gradient (the last good checkpoint is kept); its subclass
+        TrainingError: a non-finite loss or gradient, or weights / optimiser state left non-finite by an
+            optimiser step (the last good checkpoint is kept); its subclass
             TrainingDataError (a ValueError too) for a window of the data found not to be valid events as it
             was read (a NaN time, a coordinate outside the sensor: the file, rows and problem named).
         ValueError / FileNotFoundError: bad config or data (from the dataset; each file's events are checked
@@ -1257,6 +1260,13 @@ def _run_training(config, run_dir: Path, ckpt: dict | None, model: torch.nn.Modu
                     raise TrainingError(f"step {step + 1}: non-finite gradient in {bad[:3]}; stopped, the last good "
                                         f"checkpoint is kept ({_last_good(ckpt_path)})")
                 optimiser.step()
+                bad = _non_finite_after_step(model, optimiser)
+                if bad:  # (before this step's row and checkpoint: the state on disk stays the last good one)
+                    raise TrainingError(f"step {step + 1}: the optimiser step left non-finite values in {bad[:3]} "
+                                        "(a finite gradient too large for float32's square in Adam's second moment, "
+                                        "|g| > 1.8e19, or an update past float32's range: the run diverges; the loss "
+                                        f"was {float(loss.detach()):.4g}); stopped, the last good checkpoint is kept "
+                                        f"({_last_good(ckpt_path)}); a smaller lr may train")
             step += 1
             position += 1
             value = float(loss.detach())
@@ -1295,6 +1305,30 @@ def _run_training(config, run_dir: Path, ckpt: dict | None, model: torch.nn.Modu
     return {"steps": step, "start_step": start_step, "final_loss": losses[-1] if losses else None,
             "losses": losses, "validation": validations, "checkpoint": ckpt_path, "metrics": metrics_path,
             "seconds": time.perf_counter() - t_start}
+
+
+def _non_finite_after_step(model: torch.nn.Module, optimiser: torch.optim.Optimizer) -> list[str]:
+    """The parameters whose weight, or whose optimiser state (Adam's moments: the state of the parameter's shape),
+    holds NaN/inf after an optimiser step (``"NAME"`` or ``"NAME (exp_avg_sq)"``). The gradient check before the
+    step does not see these: a finite gradient of more than ~1.8e19 squares to inf in float32, after which that
+    weight's update is 0 (m / inf) at every later step, the run going on, silently frozen, and its checkpoints
+    holding the inf.
+
+    A float64 sum per tensor is finite exactly where every value is (float32's largest number times any tensor's
+    size stays far inside float64's range), one device sync for all: 1.8 ms a step for the quarter width's
+    weights and moments on one thread here, against 7 ms for ``isfinite().all()`` per tensor (which MPS, without
+    float64, uses)."""
+    named = []
+    for name, p in model.named_parameters():
+        named.append((name, p.detach()))
+        named += [(f"{name} ({k})", v) for k, v in optimiser.state.get(p, {}).items()
+                  if isinstance(v, torch.Tensor) and v.is_floating_point() and v.shape == p.shape]
+
+    def finite(t: torch.Tensor) -> torch.Tensor:
+        return torch.isfinite(t).all() if t.device.type == "mps" else torch.isfinite(t.sum(dtype=torch.float64))
+
+    flags = torch.stack([finite(t) for _, t in named]).tolist() if named else []
+    return [name for (name, _), ok in zip(named, flags, strict=True) if not ok]
 
 
 def _loader_error(exc: BaseException) -> str:

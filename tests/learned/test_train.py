@@ -125,6 +125,24 @@ def test_nan_stops_keeps_last_good_checkpoint_and_resume_recovers(straight, sim_
     assert _same_weights(run / "checkpoint.pt", tmp_path / "checkpoint.pt")
 
 
+def test_a_finite_gradient_too_large_for_adam_stops_before_its_checkpoint(sim_file, tmp_path, monkeypatch):
+    """A loss of ~1e25 (finite, as are its gradients) squares to inf in Adam's float32 second moment: that
+    weight's update is 0 ever after (m / inf), so the run went on, frozen, and wrote the inf into its checkpoint
+    (step 4, a checkpoint step here). It stops at that step, before its row and checkpoint."""
+    cfg = dataclasses.replace(CFG, checkpoint_every=2)
+    _hook_loss(monkeypatch, 4, lambda out: {**out, "loss": out["loss"] * 1e25})
+    with pytest.raises(TrainingError, match=r"step 4: the optimiser step left non-finite values in "
+                                            r"\['encoder\.0\.weight \(exp_avg_sq\)'.*last good checkpoint is kept.*"
+                                            r"step 2\).*smaller lr"):
+        train(cfg, sim_file, tmp_path, progress=False)
+    ckpt = load_checkpoint(tmp_path / "checkpoint.pt")
+    assert ckpt["step"] == 2
+    state = [t for s in ckpt["optimizer"]["state"].values() for t in s.values()]
+    assert state and all(bool(torch.isfinite(t).all()) for t in state)
+    assert all(bool(torch.isfinite(w).all()) for w in ckpt["model"].values())
+    assert [int(r[0]) for r in _rows(tmp_path / "metrics.csv")[1:]] == [1, 2, 3]
+
+
 def _raising_loss(exc, where: str):
     """train's loss function raising ``exc`` in the step's ``where`` ("forward" or "backward") pass."""
     real = train_mod._loss_fn
