@@ -168,6 +168,9 @@ MAX_BATCH_TENSOR_BYTES = 16 << 30
 #: measured on the 2 cores here, still 4 months at 10 ms a step, and the summary keeps every step's loss in memory
 #: (32 bytes a step, measured: 32 GB). A typo of extra zeros is named, not trained on until the memory runs out.
 MAX_STEPS = 10 ** 9
+#: The largest float32 (the networks' weights): Adam's update of a weight, lr / (1 - betas[0]) at its first step,
+#: and weight_decay are converted to it (:meth:`TrainConfig.validate`).
+FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 
 def _paths(value) -> tuple[str, ...]:
@@ -372,6 +375,17 @@ class TrainConfig:
             bad("lr_decay", "must be in (0, 1]")
         if len(self.betas) != 2 or not all(0 <= b < 1 for b in self.betas):
             bad("betas", "must be two numbers in [0, 1)")
+        # Adam's first step moves a weight by up to lr / (1 - beta1) (its bias correction), a number torch converts
+        # to the weights' float32: past its range the step failed with torch's bare "value cannot be converted to
+        # type float without overflow", naming neither the step nor the setting (weight_decay likewise)
+        first_step = self.lr / (1 - self.betas[0])
+        if first_step > FLOAT32_MAX:
+            bad("lr", f"is too large: Adam's first step moves a weight by up to lr / (1 - betas[0]) = "
+                      f"{first_step:.4g}, past float32's largest number ({FLOAT32_MAX:.4g}, the weights' type); the "
+                      "default is 1e-5")
+        if self.weight_decay > FLOAT32_MAX:
+            bad("weight_decay", f"is past float32's largest number ({FLOAT32_MAX:.4g}, the weights' type: Adam adds "
+                                "weight_decay x weight to each gradient)")
         if self.max_flow_px_per_bin is not None and not (math.isfinite(self.max_flow_px_per_bin)
                                                          and self.max_flow_px_per_bin > 0):
             bad("max_flow_px_per_bin", "must be a finite number > 0 or omitted (omitted: a linear head)")

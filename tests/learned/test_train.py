@@ -857,6 +857,24 @@ def test_absurd_sizes_are_named_with_their_bound(tmp_path, capsys):
     assert not (tmp_path / "run").exists()
 
 
+def test_a_learning_rate_or_weight_decay_past_float32_is_named(tmp_path):
+    """Adam's first step moves a weight by lr / (1 - betas[0]), converted to the weights' float32: past its range
+    (lr 1e38, weight_decay 1e39) the first step failed with torch's bare "value cannot be converted to type float
+    without overflow", naming neither the step nor the setting."""
+    from learned.train_egodepth import EgoDepthConfig
+
+    path = tmp_path / "cfg.toml"
+    _assert_refused(path, [
+        ("lr = 1e38", r"cfg.toml: TrainConfig.lr = 1e\+38: is too large: Adam's first step moves a weight by up to "
+                      r"lr / \(1 - betas\[0\]\) = 1e\+39, past float32's largest number \(3.403e\+38"),
+        ("lr = 1e36\nbetas = [0.999, 0.999]", r"TrainConfig.lr = 1e\+36: is too large: .* = 1e\+39"),
+        ("weight_decay = 1e39", r"TrainConfig.weight_decay = 1e\+39: is past float32's largest number"),
+    ])
+    with pytest.raises(ValueError, match=r"EgoDepthConfig.lr = 1e\+38: is too large"):
+        EgoDepthConfig(lr=1e38)
+    assert TrainConfig(lr=3e37, weight_decay=3e38).lr == 3e37  # (a first step of 3e38: still a float32)
+
+
 def test_config_values_that_would_be_misread_are_refused(tmp_path):
     """A fractional or textual crop was truncated / converted, the text "no" for a switch counted as true, and
     an infinite flow bound passed the check to give a NaN loss at step 1."""
