@@ -1263,9 +1263,10 @@ def _run_training(config, run_dir: Path, ckpt: dict | None, model: torch.nn.Modu
                 loss = terms["loss"]
                 if not bool(torch.isfinite(loss)):
                     samples = batches.batch(epoch, position)
-                    raise TrainingError(f"step {step + 1}: the loss is {float(loss.detach())} (non-finite) on the "
-                                        f"batch of epoch {epoch}, samples {samples}; "
-                                        f"stopped, the last good checkpoint is kept ({_last_good(ckpt_path)})")
+                    raise TrainingError(f"step {step + 1}: the loss is {float(loss.detach())} (non-finite"
+                                        f"{_non_finite_terms(terms)}) on the batch of epoch {epoch}, samples "
+                                        f"{samples}; stopped, the last good checkpoint is kept "
+                                        f"({_last_good(ckpt_path)})")
                 optimiser.zero_grad(set_to_none=True)
                 loss.backward()
                 bad = [n for n, p in model.named_parameters() if p.grad is not None and
@@ -1319,6 +1320,17 @@ def _run_training(config, run_dir: Path, ckpt: dict | None, model: torch.nn.Modu
     return {"steps": step, "start_step": start_step, "final_loss": losses[-1] if losses else None,
             "losses": losses, "validation": validations, "checkpoint": ckpt_path, "metrics": metrics_path,
             "seconds": time.perf_counter() - t_start}
+
+
+def _non_finite_terms(terms: dict) -> str:
+    """``"; non-finite terms: teacher = nan, ..."`` for the logged terms of a step (its ``terms`` but the total) that
+    hold NaN/inf, or ``""``: which one broke (a teacher file's NaN flows, an overflowing smoothness term) is what a
+    non-finite total alone does not say."""
+    bad = [f"{k} = {float(v.detach().sum())}" for k, v in terms.items()
+           if k != "loss" and isinstance(v, torch.Tensor) and not bool(torch.isfinite(v).all())]
+    if not bad:
+        return ""
+    return "; non-finite terms: " + ", ".join(bad[:8]) + (f" and {len(bad) - 8} more" if len(bad) > 8 else "")
 
 
 def _non_finite_after_step(model: torch.nn.Module, optimiser: torch.optim.Optimizer) -> list[str]:

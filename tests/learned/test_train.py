@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import math
 import os
 import re
 import shutil
@@ -123,6 +124,17 @@ def test_nan_stops_keeps_last_good_checkpoint_and_resume_recovers(straight, sim_
     assert resumed["losses"] == summary["losses"][3:]
     assert _rows(tmp_path / "metrics.csv") == _rows(run / "metrics.csv")
     assert _same_weights(run / "checkpoint.pt", tmp_path / "checkpoint.pt")
+
+
+def test_a_non_finite_loss_names_the_terms_that_broke(sim_file, tmp_path, monkeypatch):
+    """The stop named the total alone: a teacher file's NaN flows stopped the run as "the loss is nan" on the
+    batch's samples, which pointed at the events, not at the teacher term."""
+    nan = float("nan")
+    _hook_loss(monkeypatch, 2, lambda out: {**out, "smooth_1": out["smooth_1"] * nan,
+                                            "teacher": torch.tensor(-math.inf), "loss": out["loss"] * nan})
+    with pytest.raises(TrainingError, match=r"step 2: the loss is nan \(non-finite; non-finite terms: smooth_1 = nan, "
+                                            r"teacher = -inf\) on the batch of epoch 0"):
+        train(CFG, sim_file, tmp_path, progress=False)
 
 
 def test_a_finite_gradient_too_large_for_adam_stops_before_its_checkpoint(sim_file, tmp_path, monkeypatch):
