@@ -927,7 +927,7 @@ def train(config: TrainConfig, data_files: str | os.PathLike | Sequence[str | os
         RunInUseError: another process is training in ``run_dir`` (:func:`run_lock`).
         CheckpointError: ``resume`` without a checkpoint, or one of another architecture / config.
         TrainingError: a non-finite loss or gradient, or weights / optimiser state left non-finite by an
-            optimiser step (the last good checkpoint is kept); its subclass
+            optimiser step, or a DataLoader worker process that died (the last good checkpoint is kept); its subclass
             TrainingDataError (a ValueError too) for a window of the data found not to be valid events as it
             was read (a NaN time, a coordinate outside the sensor: the file, rows and problem named).
         ValueError / FileNotFoundError: bad config or data (from the dataset; each file's events are checked
@@ -1310,6 +1310,15 @@ def _run_training(config, run_dir: Path, ckpt: dict | None, model: torch.nn.Modu
             if step % config.checkpoint_every == 0:
                 checkpoint()
         checkpoint()
+    except RuntimeError as exc:
+        if type(exc) is not RuntimeError or not str(exc).startswith(_WORKER_DIED):
+            raise
+        # (torch raises it from its SIGCHLD handler: wherever the loop was, a checkpoint's atomic save included)
+        raise TrainingError(f"step {step + 1}: a data-loading worker died ({' '.join(str(exc).split())}; one killed by "
+                            "SIGKILL, 'Killed', is most often the system's out-of-memory killer's: each worker is a "
+                            "copy of the trainer); stopped, the last good checkpoint is kept "
+                            f"({_last_good(ckpt_path)}); continue it with resume=True (--resume), with fewer "
+                            "num_workers where memory ran out (a resume may change them)") from exc
     finally:
         if main_thread:
             signal.signal(signal.SIGINT, previous if previous is not None else signal.default_int_handler)
@@ -1320,6 +1329,12 @@ def _run_training(config, run_dir: Path, ckpt: dict | None, model: torch.nn.Modu
     return {"steps": step, "start_step": start_step, "final_loss": losses[-1] if losses else None,
             "losses": losses, "validation": validations, "checkpoint": ckpt_path, "metrics": metrics_path,
             "seconds": time.perf_counter() - t_start}
+
+
+#: How torch's DataLoader starts the RuntimeError of a worker process that died (killed by a signal, or exited)
+#: rather than raised an error of its own ("Caught ... in DataLoader worker process 0"): "DataLoader worker (pid 123)
+#: is killed by signal: Killed.", "DataLoader worker (pid(s) 123) exited unexpectedly".
+_WORKER_DIED = "DataLoader worker (pid"
 
 
 def _non_finite_terms(terms: dict) -> str:

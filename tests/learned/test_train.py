@@ -1030,6 +1030,30 @@ def test_dataloader_workers_and_progress_bar_give_the_same_run(straight, sim_fil
     assert "train" in capsys.readouterr().err  # the tqdm bar
 
 
+def test_a_data_loading_worker_that_dies_stops_the_run_naming_the_step_and_the_run_resumes(straight, sim_file,
+                                                                                            tmp_path, monkeypatch):
+    """A worker killed (the out-of-memory killer's SIGKILL, here its own) came out as torch's bare RuntimeError
+    "DataLoader worker (pid N) is killed by signal: Killed.", naming neither the step nor what was kept, nor that
+    a resume goes on (raised by torch's SIGCHLD handler wherever the loop was)."""
+    summary, run = straight
+    main_pid, real = os.getpid(), train_mod._AtEpoch.__getitem__
+
+    def dies_in_epoch_1(self, key):  # (the 6th batch: its worker starts it after the checkpoint of step 3)
+        if key[0] == 1 and os.getpid() != main_pid:
+            os.kill(os.getpid(), signal.SIGKILL)
+        return real(self, key)
+
+    monkeypatch.setattr(train_mod._AtEpoch, "__getitem__", dies_in_epoch_1)
+    with pytest.raises(TrainingError, match=r"step [4-6]: a data-loading worker died \(DataLoader worker \(pid \d+\) "
+                                            r"is killed by signal: Killed.*last good checkpoint is kept \(.*step 3\); "
+                                            r"continue it with resume=True \(--resume\)"):
+        train(dataclasses.replace(CFG, num_workers=1), sim_file, tmp_path, progress=False)
+    monkeypatch.setattr(train_mod._AtEpoch, "__getitem__", real)
+    resumed = train(dataclasses.replace(CFG, num_workers=1), sim_file, tmp_path, resume=True, progress=False)
+    assert resumed["start_step"] == 3 and resumed["losses"] == summary["losses"][3:]
+    assert _same_weights(run / "checkpoint.pt", tmp_path / "checkpoint.pt")
+
+
 class _PidSamples:
     """A toy dataset: each sample is (index, epoch, pid of the process that loaded it)."""
 
