@@ -82,6 +82,7 @@ import os
 import pickle
 import random
 import signal
+import sys
 import threading
 import time
 import zipfile
@@ -1218,7 +1219,9 @@ def _run_training(config, run_dir: Path, ckpt: dict | None, model: torch.nn.Modu
             interrupts.note()
             raise KeyboardInterrupt
         interrupt["asked"] = True
-        bar.write("interrupted: finishing this step and writing a checkpoint (Ctrl-C again to stop at once)")
+        # (a notice, on stderr with the bar and the command's other notices: stdout holds results, as the AEE lines)
+        bar.write("interrupted: finishing this step and writing a checkpoint (Ctrl-C again to stop at once)",
+                  file=sys.stderr)
 
     # (not where Ctrl-C is ignored, as for a background job of a shell, or outside the main thread)
     main_thread = (threading.current_thread() is threading.main_thread()

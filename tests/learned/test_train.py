@@ -288,7 +288,8 @@ def test_refuses_other_architecture_config_and_overwrite(straight, sim_file):
     assert len(_rows(run / "metrics.csv")) == 7
 
 
-def test_ctrl_c_finishes_the_step_checkpoints_it_and_resumes_exactly(straight, sim_file, tmp_path, monkeypatch):
+def test_ctrl_c_finishes_the_step_checkpoints_it_and_resumes_exactly(straight, sim_file, tmp_path, monkeypatch,
+                                                                     capsys):
     summary, run = straight
 
     def ctrl_c(out):
@@ -305,6 +306,8 @@ def test_ctrl_c_finishes_the_step_checkpoints_it_and_resumes_exactly(straight, s
     finally:
         signal.signal(signal.SIGINT, outer)
     assert load_checkpoint(tmp_path / "checkpoint.pt")["step"] == 2  # step 2 finished; checkpoint_every is 3
+    out, err = capsys.readouterr()  # the notice with the command's others, on stderr (it was printed on stdout)
+    assert "interrupted: finishing this step and writing a checkpoint" in err and "interrupted" not in out
     monkeypatch.setattr(train_mod, "_loss_fn", real)
     resumed = train(CFG, sim_file, tmp_path, resume=True, progress=False)
     assert resumed["start_step"] == 2 and resumed["losses"] == summary["losses"][2:]
