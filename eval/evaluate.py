@@ -1313,11 +1313,13 @@ def evaluate_flow(data_path, gt_path, pred_path, dt: int, protocol: str | FlowPr
                     "protocol": protocol.to_dict(), "sequence": sequence, "outdoor": outdoor,
                     "section": sec_info, "time_tol_s": time_tol_s}
         _finish_commit(out_dir)  # an earlier evaluation stopped (SIGKILL) while it was moved into place
-        # a resume checks its inputs against the parts' manifest; without parts to resume, as a new run
+        # a resume checks its inputs against the parts' manifest; without parts to resume, as a new run. Either
+        # way the earlier metrics.json's figures are dropped where not drawn again (a resume left them beside the
+        # new metrics.json: a --figures 5 evaluation resumed with --figures 2 kept 3 figures it listed no more)
         resuming = resume and _read_json(out_dir / PARTS_DIR / "manifest.json") is not None
-        old_figures = [] if resuming else _replace_earlier(
+        old_figures = _replace_earlier(
             out_dir, {k: str(getattr(inp, f"{k}_path").resolve()) for k in ("data", "gt", "pred")}, dt, protocol,
-            camera, overwrite)
+            camera, overwrite or resuming)
         out_dir.mkdir(parents=True, exist_ok=True)
         parts = _Parts(out_dir, manifest, resume)
         try:

@@ -486,6 +486,31 @@ def test_resume_tolerates_a_cut_line(seq, tmp_path):
     assert m["sequence_metrics"]["n_windows"] == 16
 
 
+def test_a_resume_drops_the_earlier_figures_it_does_not_draw_again(seq, tmp_path, monkeypatch):
+    """A resume replaces the earlier metrics.json as a new run does: the figures that one listed and the resumed
+    run did not draw are removed (they were left in figures/, beside a metrics.json that lists them no more)."""
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V * 0.8)
+    out = tmp_path / "out"
+    first = run(seq, pred, out, figures=4)
+    assert len(first["figures"]) == 4
+    real = ev_mod._evaluate_window
+
+    def interrupted(inp, k, *a):
+        if k == 5:
+            raise KeyboardInterrupt
+        return real(inp, k, *a)
+
+    monkeypatch.setattr(ev_mod, "_evaluate_window", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        run(seq, pred, out, figures=2)  # (a new run: its parts replace the earlier ones)
+    monkeypatch.setattr(ev_mod, "_evaluate_window", real)
+    m = run(seq, pred, out, figures=2, resume=True)
+    assert m["figures"] == ["figures/window_00000.png", "figures/window_00015.png"]
+    assert sorted(p.name for p in (out / "figures").iterdir()) == ["window_00000.png", "window_00015.png"]
+    ref = run(seq, pred, tmp_path / "ref", figures=2)
+    assert m["windows"] == ref["windows"] and m["sequence_metrics"] == ref["sequence_metrics"]
+
+
 def test_metrics_json_reads_into_tables(seq, tmp_path):
     pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V + np.array([1.0, 0]) / (t1 - t0))
     m = run(seq, pred, tmp_path / "out", method="mine", sequence="indoor_flying2", section="all")
