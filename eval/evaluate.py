@@ -73,6 +73,8 @@ Output, in ``out_dir`` (written atomically; nothing half-written):
   motion (``egomotion_errors.png``, :func:`eval.figures.save_egomotion_errors_figure`).
 * ``.evaluate_commit/``: only between the commit of a new evaluation and the end of its move into place (a
   SIGKILL there): the next evaluation into ``out_dir`` moves the rest of it in first (``_finish_commit``).
+* ``.evaluate.lock``: only while an evaluation writes ``out_dir`` (:func:`evaluation_lock`; a killed one's
+  stays, locking nothing): a second evaluation into ``out_dir`` at the same time is refused.
 * ``.evaluate_parts/``: the per-window cache (``manifest.json`` and ``windows.jsonl``, one JSON
   record per finished window). ``resume=True`` reuses it when the inputs and settings are unchanged
   (otherwise an error says what changed); without ``resume`` it is discarded.
@@ -119,6 +121,7 @@ Optional depth and egomotion (used when the result file has these extra per-wind
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -134,6 +137,7 @@ from tqdm import tqdm
 from cmax import interrupts
 from cmax.atomic import DISK_FULL, sweep_once, temp_prefix, write_text_atomic
 from cmax.events import EventsError, _number
+from cmax.locks import exclusive_lock
 from cmax.mvsec import MvsecData, MvsecFormatError
 from cmax.result_file import ResultFileError, inverse_depth_is_metric, read_result, read_window_flow
 from cmax.se3 import twist_to_pose
@@ -513,6 +517,25 @@ def _replace_earlier(out_dir: Path, files: dict, dt: int, protocol: FlowProtocol
 COMMIT_DIR = ".evaluate_commit"
 #: the new ``metrics.json`` there (another name: ``cmax tables`` reads every ``metrics.json`` under a folder)
 STAGED_METRICS = "metrics.staged.json"
+
+
+#: ``out_dir``'s lock file while an evaluation writes it (:func:`evaluation_lock`)
+LOCK_FILE = ".evaluate.lock"
+
+
+@contextlib.contextmanager
+def evaluation_lock(out_dir: Path):
+    """Hold ``out_dir``'s lock (:data:`LOCK_FILE`, :func:`cmax.locks.exclusive_lock`) while the block runs: a
+    second evaluation into ``out_dir`` (from any process) is refused with an :class:`EvaluationError` naming who
+    holds it. Two at once discarded each other's parts, and the one that committed last kept the figures of the
+    other beside its metrics.json (or failed with a traceback where both committed at once). Unlocked where no
+    lock file can be made (a folder not writable): the evaluation's own writes then say why."""
+    def refused(holder: str, path: Path) -> EvaluationError:
+        return EvaluationError(f"{out_dir}: another evaluation is writing this folder ({holder} holds {path}); wait "
+                               "for it to finish or stop it, or choose another output (`cmax evaluate --out`)")
+
+    with exclusive_lock(out_dir, LOCK_FILE, refused, unlocked_where_unwritable=True) as path:
+        yield path
 
 
 def _finish_commit(out_dir: Path) -> None:
@@ -1284,6 +1307,7 @@ def evaluate_flow(data_path, gt_path, pred_path, dt: int, protocol: str | FlowPr
             raise EvaluationError(f"out_dir {out_dir} is one of the input files")
 
     inp = _Inputs(data_path, gt_path, pred_path, dt, camera, check_names, time_tol_s)
+    held = contextlib.ExitStack()
     try:
         sequence = sequence or sequence_name_from_path(inp.data_path)
         method = method or str(inp.pred.attrs.get("method") or inp.pred_path.stem)
@@ -1312,6 +1336,7 @@ def evaluate_flow(data_path, gt_path, pred_path, dt: int, protocol: str | FlowPr
                     "pred": _file_id(inp.pred_path), "dt": dt, "camera": camera,
                     "protocol": protocol.to_dict(), "sequence": sequence, "outdoor": outdoor,
                     "section": sec_info, "time_tol_s": time_tol_s}
+        held.enter_context(evaluation_lock(out_dir))  # (one evaluation at a time writes out_dir)
         _finish_commit(out_dir)  # an earlier evaluation stopped (SIGKILL) while it was moved into place
         # a resume checks its inputs against the parts' manifest; without parts to resume, as a new run. Either
         # way the earlier metrics.json's figures are dropped where not drawn again (a resume left them beside the
@@ -1390,4 +1415,5 @@ def evaluate_flow(data_path, gt_path, pred_path, dt: int, protocol: str | FlowPr
         result["path"] = str(path)
         return result
     finally:
+        held.close()
         inp.close()

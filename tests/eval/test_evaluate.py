@@ -5,6 +5,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import subprocess
+import sys
+import time
 import warnings
 
 import numpy as np
@@ -27,6 +30,7 @@ from eval.metrics import arpe_deg, pose_at, relative_pose
 from eval.mvsec_gt import MvsecGT, write_mvsec_gt
 from eval.protocols import EvaluatedSection, FlowProtocol, get_protocol
 from eval.tables import depth_table, egomotion_table, flow_table, load_results
+from tests._proc import ROOT
 
 H, W = 30, 40
 V = np.array([60.0, -30.0])  # GT flow, px/s
@@ -509,6 +513,73 @@ def test_a_resume_drops_the_earlier_figures_it_does_not_draw_again(seq, tmp_path
     assert sorted(p.name for p in (out / "figures").iterdir()) == ["window_00000.png", "window_00015.png"]
     ref = run(seq, pred, tmp_path / "ref", figures=2)
     assert m["windows"] == ref["windows"] and m["sequence_metrics"] == ref["sequence_metrics"]
+
+
+def test_a_second_evaluation_into_the_same_folder_is_refused_while_one_runs(seq, tmp_path, monkeypatch):
+    """One evaluation at a time writes an --out folder: a second one (here of another result, with overwrite)
+    started while the first runs is refused, naming the folder, and touches nothing; the first finishes whole."""
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V * 0.8)
+    other = make_pred(tmp_path / "q.h5", seq["data"], 1, lambda k, t0, t1: V * 1.2)
+    out = tmp_path / "out"
+    real = ev_mod._evaluate_window
+    refused = []
+
+    def meanwhile(inp, k, *a):
+        if k == 3:
+            with pytest.raises(EvaluationError, match="another evaluation is writing this folder") as err:
+                run(seq, other, out, overwrite=True, figures=1)
+            refused.append(str(err.value))
+        return real(inp, k, *a)
+
+    monkeypatch.setattr(ev_mod, "_evaluate_window", meanwhile)
+    m = run(seq, pred, out, figures=2)
+    assert len(refused) == 1 and str(out) in refused[0] and "--out" in refused[0]
+    monkeypatch.setattr(ev_mod, "_evaluate_window", real)
+    ref = run(seq, pred, tmp_path / "ref", figures=2)
+    assert m["windows"] == ref["windows"] and m["files"]["pred"] == str(pred.resolve())
+    assert json.loads((out / "metrics.json").read_text())["windows"] == ref["windows"]
+    assert not (out / ev_mod.LOCK_FILE).exists()  # (given up with the run)
+    run(seq, other, out, overwrite=True)  # (and free for the next)
+
+
+def test_an_evaluation_in_another_process_holds_the_folder(seq, tmp_path):
+    """The lock holds across processes: an evaluation waiting in another process (on a file this test writes,
+    no timing) keeps a second one out of its folder; once let go, it finishes with the uninterrupted scores."""
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V * 0.8)
+    out, started, go = tmp_path / "out", tmp_path / "started", tmp_path / "go"
+    code = f"""
+import os, pathlib, time
+import eval.evaluate as ev
+real = ev._evaluate_window
+def waiting(inp, k, *a):
+    if k == 2:
+        pathlib.Path({str(started)!r}).touch()
+        end = time.monotonic() + 120
+        while not os.path.exists({str(go)!r}) and time.monotonic() < end:
+            time.sleep(0.02)
+    return real(inp, k, *a)
+ev._evaluate_window = waiting
+ev.evaluate_flow({str(seq["data"])!r}, {str(seq["gt"])!r}, {str(pred)!r}, 1, out_dir={str(out)!r}, progress=False,
+                 figures=1)
+"""
+    child = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                             text=True)
+    try:
+        end = time.monotonic() + 120
+        while not started.exists() and child.poll() is None and time.monotonic() < end:
+            time.sleep(0.02)
+        assert started.exists(), child.communicate()[1]
+        with pytest.raises(EvaluationError, match=r"another evaluation is writing this folder \(process"):
+            run(seq, pred, out)
+        go.touch()
+        _, err = child.communicate(timeout=120)
+        assert child.returncode == 0, err
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait()
+    ref = run(seq, pred, tmp_path / "ref", figures=1)
+    assert json.loads((out / "metrics.json").read_text())["windows"] == ref["windows"]
 
 
 def test_metrics_json_reads_into_tables(seq, tmp_path):
