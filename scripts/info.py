@@ -380,12 +380,26 @@ def _evaluation(path: Path) -> dict:
     return out
 
 
-def _lines(path: Path) -> int:
+def _windows_done(path: Path) -> int:
+    """The windows an unfinished evaluation's ``windows.jsonl`` holds, by the evaluation's own rule
+    (``eval.evaluate._Parts._load``): a line that is a JSON object with ``k``, each window once; a line an
+    interruption cut (not JSON) is no finished window."""
+    done = set()
     try:
         with open(path, "rb") as fh:
-            return sum(1 for line in fh if line.strip())
+            for line in fh:
+                try:
+                    rec = json.loads(line)
+                except ValueError:
+                    continue
+                if isinstance(rec, dict) and "k" in rec:
+                    try:
+                        done.add(int(rec["k"]))
+                    except (TypeError, ValueError):
+                        continue
     except OSError:
         return 0
+    return len(done)
 
 
 def _parts(path: Path) -> dict:
@@ -432,7 +446,7 @@ def describe(path: str | os.PathLike, time_unit: str | None = None) -> dict:
         elif (path / "manifest.json").is_file() and path.name.endswith(".parts"):
             facts = _parts(path)
         elif (path / ".evaluate_parts").is_dir():
-            done = _lines(path / ".evaluate_parts" / "windows.jsonl")
+            done = _windows_done(path / ".evaluate_parts" / "windows.jsonl")
             facts = {"kind": "unfinished_evaluation", "windows_done": done}
         elif (path / "forward_timestamps.txt").is_file() or (
                 path.name == "forward" and (path.parent / "forward_timestamps.txt").is_file()):

@@ -459,3 +459,15 @@ def test_a_dsec_camera_folder(tmp_path, capsys):
     assert rc == 0 and "(events.h5, rectify_map.h5, flow/)" in out and "DSEC rectification map, 4 x 5" in out
     assert "DSEC flow GT\n    1 window, " in out and "    1 flow PNG of 4 x 5" in out
     assert "the maps are 4 x 5, not DSEC's 480 x 640: give cmax solve --sensor-size 4 5" in out
+
+
+def test_an_unfinished_evaluation_counts_no_cut_last_line(tmp_path, capsys):
+    # what a SIGKILL leaves: the last record cut mid-line (cmax evaluate --resume skips it, so must cmax info)
+    parts = tmp_path / "ev" / ".evaluate_parts"
+    parts.mkdir(parents=True)
+    (parts / "windows.jsonl").write_text('{"k": 0, "aee": 1.0}\n{"k": 1, "aee": 2.0}\n{"k": 2, "ae')
+    rc, out, err = cli(capsys, "--json", tmp_path / "ev")
+    assert rc == 0, err
+    assert json.loads(out)["windows_done"] == 2
+    rc, out, err = cli(capsys, tmp_path / "ev")
+    assert rc == 0 and "ev: an unfinished evaluation: 2 windows done;" in out, (out, err)
