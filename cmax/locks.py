@@ -25,7 +25,7 @@ try:
 except ImportError:  # (no flock: Windows; nothing is locked there)
     fcntl = None
 
-__all__ = ["exclusive_lock", "lock_holder"]
+__all__ = ["exclusive_lock", "held_by", "lock_holder"]
 
 #: the descriptors of the locks this process holds (closed in a forked child: :func:`_close_in_child`)
 _HELD: set[int] = set()
@@ -55,6 +55,30 @@ def lock_holder(fd: int) -> str:
     if len(words) >= 2 and words[0].isdigit():
         return f"process {words[0]} on {words[1]}"
     return "another process"
+
+
+def held_by(path: str | os.PathLike) -> str | None:
+    """Who holds the lock file ``path`` now (as :func:`lock_holder` says), or None where nobody does: no such
+    file, a killed run's file (locking nothing), no ``fcntl``, or a file that cannot be opened. For a reader
+    that only reports (``cmax info``): nothing is made or removed; the lock is taken for the check alone (a
+    run starting in that instant could be refused once, naming this process)."""
+    if fcntl is None:
+        return None
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return None
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return lock_holder(fd)
+        except OSError:
+            return None
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        return None
+    finally:
+        os.close(fd)
 
 
 def _acquire(folder: Path, name: str, refused: Callable[[str, Path], BaseException]) -> tuple[int, Path, bool]:

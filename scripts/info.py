@@ -21,6 +21,9 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+#: the lock file an evaluation holds in its --out folder while it runs (``eval.evaluate.LOCK_FILE``)
+EVALUATE_LOCK = ".evaluate.lock"
+
 __all__ = ["InfoError", "describe", "format_info", "jsonable"]
 
 
@@ -407,7 +410,7 @@ def _parts(path: Path) -> dict:
     files are damaged (empty or truncated: a resume solves them again), as the driver tells them
     (:func:`cmax.driver.check_parts`, which reads every part). Where the manifest holds no usable windows and
     sensor size, the part files are counted as done and ``windows_damaged`` is None (nothing to check them by)."""
-    from cmax.driver import check_parts
+    from cmax.driver import check_parts, lock_path_for
 
     try:
         manifest = json.loads((path / "manifest.json").read_text(encoding="utf-8"))
@@ -422,7 +425,17 @@ def _parts(path: Path) -> dict:
         done, damaged = sum(1 for _ in path.glob("[0-9]*.npz")), None
     return {"kind": "unfinished_run", "windows": len(windows) if isinstance(windows, list) else None,
             "windows_done": done, "windows_damaged": damaged,
-            "method": attrs.get("method") if isinstance(attrs, dict) else None}
+            "method": attrs.get("method") if isinstance(attrs, dict) else None,
+            **_in_use(lock_path_for(path.with_name(path.name[:-len(".parts")])))}
+
+
+def _in_use(lock: Path) -> dict:
+    """``{"in_use_by": WHO, "lock": LOCK}`` where another process holds the lock file ``lock`` now (a run under
+    way: :func:`cmax.locks.held_by`), else ``{"in_use_by": None}`` (a killed run's lock file locks nothing)."""
+    from cmax.locks import held_by
+
+    holder = held_by(lock)
+    return {"in_use_by": holder, "lock": str(lock)} if holder is not None else {"in_use_by": None}
 
 
 def describe(path: str | os.PathLike, time_unit: str | None = None) -> dict:
@@ -447,7 +460,7 @@ def describe(path: str | os.PathLike, time_unit: str | None = None) -> dict:
             facts = _parts(path)
         elif (path / ".evaluate_parts").is_dir():
             done = _windows_done(path / ".evaluate_parts" / "windows.jsonl")
-            facts = {"kind": "unfinished_evaluation", "windows_done": done}
+            facts = {"kind": "unfinished_evaluation", "windows_done": done, **_in_use(path / EVALUATE_LOCK)}
         elif (path / "forward_timestamps.txt").is_file() or (
                 path.name == "forward" and (path.parent / "forward_timestamps.txt").is_file()):
             facts = _flow_gt(path)
@@ -527,6 +540,11 @@ def _count(n, noun: str, plural: str | None = None, thousands: bool = True) -> s
 
 def _size(size) -> str:
     return "" if size is None else f", {size[0]} x {size[1]} (H x W)"
+
+
+def _under_way(facts: dict) -> str:
+    return (f"{facts['in_use_by']} holds {facts['lock']}: wait for it to finish (a --resume now would be refused), "
+            "or stop it and resume it then")
 
 
 def format_info(facts: dict) -> list[str]:
@@ -691,11 +709,15 @@ def format_info(facts: dict) -> list[str]:
         damaged = facts.get("windows_damaged")
         if damaged:
             done += f", {damaged} damaged (solved again on --resume)"
+        if facts.get("in_use_by"):
+            return [f"{path}: part files of a run under way (method {facts['method']}): {done}; {_under_way(facts)}"]
         return [f"{path}: part files of an unfinished run (method {facts['method']}): {done}; run the command again "
                 "with --resume to finish it"]
     if kind == "unfinished_evaluation":
-        return [f"{path}: an unfinished evaluation: {_count(facts['windows_done'], 'window', thousands=False)} done; "
-                "run cmax evaluate again with --resume to finish it"]
+        done = f"{_count(facts['windows_done'], 'window', thousands=False)} done"
+        if facts.get("in_use_by"):
+            return [f"{path}: an evaluation under way: {done}; {_under_way(facts)}"]
+        return [f"{path}: an unfinished evaluation: {done}; run cmax evaluate again with --resume to finish it"]
     if kind == "sequences":
         n = len(facts["sequences"])
         return [f"{path}: a folder of {n} sequence{'s' if n != 1 else ''}: {', '.join(facts['sequences'])}"]

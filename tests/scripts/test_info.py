@@ -471,3 +471,33 @@ def test_an_unfinished_evaluation_counts_no_cut_last_line(tmp_path, capsys):
     assert json.loads(out)["windows_done"] == 2
     rc, out, err = cli(capsys, tmp_path / "ev")
     assert rc == 0 and "ev: an unfinished evaluation: 2 windows done;" in out, (out, err)
+
+
+def test_a_run_under_way_is_not_called_unfinished(tmp_path, capsys):
+    # a solve's parts folder and an evaluation's, while another holder has their lock: no "--resume" advice
+    from cmax.driver import result_lock
+    from eval.evaluate import evaluation_lock
+
+    parts = tmp_path / "r.h5.parts"
+    parts.mkdir()
+    (parts / "manifest.json").write_text(json.dumps({"attrs": {"method": "fake"}}))
+    (tmp_path / "ev" / ".evaluate_parts").mkdir(parents=True)
+    (tmp_path / "ev" / ".evaluate_parts" / "windows.jsonl").write_text('{"k": 0}\n')
+    with result_lock(tmp_path / "r.h5"), evaluation_lock(tmp_path / "ev"):
+        rc, out, err = cli(capsys, parts, tmp_path / "ev")
+        assert rc == 0, err
+        assert "--resume to finish" not in out, out
+        assert f"{parts}: part files of a run under way (method fake): 0 windows done; process {os.getpid()}" in out
+        assert f"holds {tmp_path / 'r.h5.lock'}: wait for it to finish" in out
+        assert f"{tmp_path / 'ev'}: an evaluation under way: 1 window done; process {os.getpid()}" in out
+        rc, out, _ = cli(capsys, "--json", parts)
+        assert rc == 0 and json.loads(out)["in_use_by"].startswith(f"process {os.getpid()} ")
+    # what a killed run leaves: the lock files, locking nothing (an unfinished run again)
+    (tmp_path / "r.h5.lock").write_text(f"{os.getpid()} host\n")
+    (tmp_path / "ev" / ".evaluate.lock").write_text(f"{os.getpid()} host\n")
+    rc, out, err = cli(capsys, parts, tmp_path / "ev")
+    assert rc == 0, err
+    assert f"{parts}: part files of an unfinished run (method fake): 0 windows done; run the command again" in out
+    assert f"{tmp_path / 'ev'}: an unfinished evaluation: 1 window done; run cmax evaluate again" in out
+    rc, out, _ = cli(capsys, "--json", parts)
+    assert rc == 0 and json.loads(out)["in_use_by"] is None
