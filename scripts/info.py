@@ -383,6 +383,19 @@ def _evaluation(path: Path) -> dict:
     return out
 
 
+def _training_run(path: Path) -> dict:
+    """A ``cmax train`` run folder: its checkpoint, its files (not the hidden ones the trainer keeps for itself:
+    its lock, ``.train.lock``, and the temporaries ``.NAME.*.tmp`` a killed run leaves, which the next run
+    removes: :func:`learned.train.remove_stale_temporaries`, named apart), and who trains in it now."""
+    from learned.train import LOCK_NAME
+
+    names = sorted(p.name for p in path.iterdir())
+    return {"kind": "training_run", "checkpoint": _checkpoint(path / "checkpoint.pt"),
+            "files": [n for n in names if not n.startswith(".")],
+            "stale_temporaries": [n for n in names if n.startswith(".") and n.endswith(".tmp")],
+            **_in_use(path / LOCK_NAME)}
+
+
 def _windows_done(path: Path) -> int:
     """The windows an unfinished evaluation's ``windows.jsonl`` holds, by the evaluation's own rule
     (``eval.evaluate._Parts._load``): a line that is a JSON object with ``k``, each window once; a line an
@@ -452,8 +465,7 @@ def describe(path: str | os.PathLike, time_unit: str | None = None) -> dict:
         if (path / "metrics.json").is_file():
             facts = _evaluation(path)
         elif (path / "checkpoint.pt").is_file():
-            facts = {"kind": "training_run", "checkpoint": _checkpoint(path / "checkpoint.pt"),
-                     "files": sorted(p.name for p in path.iterdir())}
+            facts = _training_run(path)
         elif any(path.glob("*camchain*.yaml")) or (path / "calib.txt").is_file():
             facts = _calibration(path)
         elif (path / "manifest.json").is_file() and path.name.endswith(".parts"):
@@ -658,6 +670,12 @@ def format_info(facts: dict) -> list[str]:
                        + (f"; torch {c['torch_version']}" if c["torch_version"] else "")]
         if c["config"]:
             lines.append("  " + ", ".join(f"{k} = {v}" for k, v in c["config"].items()))
+        if facts.get("in_use_by"):
+            lines.append(f"  in use: {facts['in_use_by']} holds {facts['lock']} (a trainer is running: its "
+                         "checkpoint changes as it goes)")
+        if facts.get("stale_temporaries"):
+            lines.append(f"  {_count(len(facts['stale_temporaries']), 'temporary file')} a killed run left "
+                         f"({', '.join(facts['stale_temporaries'])}): the next run removes them")
         return lines
     if kind == "imu_noise":
         lines = [f"{path}: IMU noise (Kalibr's imu.yaml)"]

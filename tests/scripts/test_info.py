@@ -240,6 +240,23 @@ def test_training_run_folder(tmp_path, capsys):
     assert rc == 0, err
     assert "run: training run (checkpoint.pt, config.json, metrics.csv)" in out
     assert "  step 2 of 2, epoch 0; resumable" in out and "num_events = 600, crop = [32, 64]" in out
+    # what a killed trainer leaves (its lock file, a checkpoint's temporary) is no file of the run's
+    (tmp_path / "run" / ".train.lock").write_text("1 host\n")
+    (tmp_path / "run" / ".checkpoint.pt.abc123.tmp").write_bytes(b"cut")
+    rc, out, err = cli(capsys, tmp_path / "run")
+    assert rc == 0, err
+    assert out.splitlines()[0].endswith("run: training run (checkpoint.pt, config.json, metrics.csv)"), out
+    assert ("  1 temporary file a killed run left (.checkpoint.pt.abc123.tmp): the next run removes them"
+            in out.splitlines())
+    assert "in use" not in out
+    from learned.train import run_lock
+
+    with run_lock(tmp_path / "run"):  # a trainer at work
+        rc, out, err = cli(capsys, "--json", tmp_path / "run")
+    facts = json.loads(out)
+    assert rc == 0 and facts["in_use_by"].startswith(f"process {os.getpid()} ") and facts["lock"].endswith(
+        ".train.lock")
+    assert facts["files"] == ["checkpoint.pt", "config.json", "metrics.csv"]
 
 
 def test_unfinished_runs_and_a_folder_of_sequences(files, tmp_path, capsys, monkeypatch):
