@@ -508,7 +508,9 @@ def _replace_earlier(out_dir: Path, files: dict, dt: int, protocol: FlowProtocol
     diffs += [name for name, a, b in (("dt", old.get("dt"), dt), ("protocol", old.get("protocol"), now_protocol),
                                       ("camera", old.get("camera"), camera)) if a != b]
     if diffs and not overwrite:
-        raise EvaluationError(f"{prior} holds an evaluation of other inputs (its {', '.join(diffs)} differ); pass "
+        which = diffs[0] if len(diffs) == 1 else f"{', '.join(diffs[:-1])} and {diffs[-1]}"
+        raise EvaluationError(f"{prior} holds an evaluation of other inputs (its {which} "
+                              f"{'differs' if len(diffs) == 1 else 'differ'}); pass "
                               "overwrite (`cmax evaluate --overwrite`) to replace it, or use another --out folder")
     return [str(f) for f in old.get("figures") or []]
 

@@ -138,7 +138,7 @@ def test_an_earlier_evaluation_of_other_inputs_is_kept_unless_overwrite(evaluate
     args = ["evaluate", "--data", seq["data"], "--gt", seq["gt"], "--dt", 1, "--out", out, "--no-progress",
             "--all-windows"]
     rc, _, err = cli(capsys, *args, "--pred", other, "--figures", 0)
-    assert rc == 2 and "holds an evaluation of other inputs (its pred differ)" in err and "--overwrite" in err
+    assert rc == 2 and "holds an evaluation of other inputs (its pred differs)" in err and "--overwrite" in err
     assert json.loads((out / "metrics.json").read_text()) == first
     # --resume without parts to resume is a new run there: refused the same way
     shutil.rmtree(out / ".evaluate_parts")
