@@ -374,6 +374,9 @@ def read_rectify_map(path: str | os.PathLike, sensor_size: tuple[int, int] | Non
                 raise DsecFormatError(f"{path}: no dataset rectify_map (DSEC's rectify_map.h5; has {sorted(f.keys())})")
             if ds.ndim != 3 or ds.shape[2] != 2 or ds.dtype.kind not in "iuf":
                 raise DsecFormatError(f"{path}: rectify_map: must be (H, W, 2) numbers, got {ds.shape} {ds.dtype}")
+            if 0 in ds.shape:  # (a damaged or foreign file: the map of no pixel)
+                raise DsecFormatError(f"{path}: rectify_map: empty, shape {ds.shape} (must map every raw pixel: "
+                                      "(H, W, 2) with H and W >= 1)")
             a = np.asarray(ds[()], dtype=np.float64)
     except OSError as exc:
         raise DsecFormatError(f"{path}: cannot read as HDF5 ({exc})") from exc

@@ -518,3 +518,12 @@ def test_a_run_under_way_is_not_called_unfinished(tmp_path, capsys):
     assert f"{tmp_path / 'ev'}: an unfinished evaluation: 1 window done; run cmax evaluate again" in out
     rc, out, _ = cli(capsys, "--json", parts)
     assert rc == 0 and json.loads(out)["in_use_by"] is None
+
+
+def test_an_empty_rectify_map_is_named(tmp_path, capsys):
+    # a damaged rectify_map.h5 of no pixel: the file named (it was numpy's "zero-size array to reduction ...")
+    with h5py.File(tmp_path / "rectify_map.h5", "w") as f:
+        f["rectify_map"] = np.zeros((0, 0, 2))
+    rc, out, err = cli(capsys, tmp_path / "rectify_map.h5")
+    assert rc == 2 and out == ""
+    assert err.startswith(f"cmax: error: {tmp_path / 'rectify_map.h5'}: rectify_map: empty, shape (0, 0, 2)"), err
