@@ -463,7 +463,7 @@ def describe(path: str | os.PathLike, time_unit: str | None = None) -> dict:
         raise InfoError(f"{path}: no such file or folder")
     if path.is_dir():
         if (path / "metrics.json").is_file():
-            facts = _evaluation(path)
+            facts = {**_evaluation(path), **_in_use(path / EVALUATE_LOCK)}
         elif (path / "checkpoint.pt").is_file():
             facts = _training_run(path)
         elif any(path.glob("*camchain*.yaml")) or (path / "calib.txt").is_file():
@@ -495,7 +495,7 @@ def describe(path: str | os.PathLike, time_unit: str | None = None) -> dict:
           or (path.suffix.lower() == ".txt" and _looks_like_spans(path))):  # (DSEC's windows)
         facts = _timestamps(path)
     elif path.name == "metrics.json":  # (an evaluation's file: its folder's facts, as for the folder itself)
-        facts = _evaluation(path.parent)
+        facts = {**_evaluation(path.parent), **_in_use(path.parent / EVALUATE_LOCK)}
     elif path.suffix.lower() == ".json":  # (was tried as HDF5: "not an .npz, .txt, .pt, .yaml or HDF5 file")
         raise InfoError(f"{path}: a JSON file that is no evaluation's metrics.json (cmax info reads an evaluation's "
                         "metrics.json, or its folder)")
@@ -719,6 +719,9 @@ def format_info(facts: dict) -> list[str]:
         if "depth_error_scale_aligned_m" in facts:
             at = ", ".join(f"{k} m {value(v)}" for k, v in facts["depth_error_scale_aligned_m"].items())
             lines.append(f"  depth error, median-scaled (m) at {at}")
+        if facts.get("in_use_by"):
+            lines.append(f"  an evaluation into this folder is under way ({facts['in_use_by']} holds {facts['lock']}): "
+                         "these are the earlier evaluation's figures until it finishes")
         return lines
     if kind == "unfinished_run":
         total = facts["windows"]

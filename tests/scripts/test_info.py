@@ -527,3 +527,17 @@ def test_an_empty_rectify_map_is_named(tmp_path, capsys):
     rc, out, err = cli(capsys, tmp_path / "rectify_map.h5")
     assert rc == 2 and out == ""
     assert err.startswith(f"cmax: error: {tmp_path / 'rectify_map.h5'}: rectify_map: empty, shape (0, 0, 2)"), err
+
+
+def test_an_evaluation_folder_being_written_again_says_so(files, capsys):
+    from eval.evaluate import evaluation_lock
+
+    rc, out, err = cli(capsys, files["eval"])
+    assert rc == 0 and "under way" not in out, (out, err)
+    with evaluation_lock(files["eval"]):  # a second evaluation into the folder, at work
+        rc, out, err = cli(capsys, files["eval"])
+        assert rc == 0, err
+        assert (f"  an evaluation into this folder is under way (process {os.getpid()} ") in out
+        assert "these are the earlier evaluation's figures until it finishes" in out.splitlines()[-1]
+        rc, out, _ = cli(capsys, "--json", files["eval"] / "metrics.json")
+        assert rc == 0 and json.loads(out)["in_use_by"].startswith(f"process {os.getpid()} ")
