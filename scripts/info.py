@@ -356,7 +356,7 @@ def _calibration(path: Path) -> dict:
 def _evaluation(path: Path) -> dict:
     try:
         m = json.loads((path / "metrics.json").read_text(encoding="utf-8"))
-    except ValueError as exc:
+    except (ValueError, RecursionError) as exc:  # (RecursionError: arrays nested too deep)
         raise InfoError(f"{path / 'metrics.json'}: not JSON ({exc})") from exc
     if not isinstance(m, dict):
         raise InfoError(f"{path / 'metrics.json'}: not an evaluation (a JSON {type(m).__name__}, not an object)")
@@ -406,7 +406,7 @@ def _windows_done(path: Path) -> int:
             for line in fh:
                 try:
                     rec = json.loads(line)
-                except ValueError:
+                except (ValueError, RecursionError):  # (cut by an interruption, or damaged)
                     continue
                 if isinstance(rec, dict) and "k" in rec:
                     try:
@@ -427,7 +427,7 @@ def _parts(path: Path) -> dict:
 
     try:
         manifest = json.loads((path / "manifest.json").read_text(encoding="utf-8"))
-    except ValueError as exc:
+    except (ValueError, RecursionError) as exc:
         raise InfoError(f"{path / 'manifest.json'}: not JSON ({exc})") from exc
     manifest = manifest if isinstance(manifest, dict) else {}
     windows, attrs, size = manifest.get("windows"), manifest.get("attrs"), manifest.get("sensor_size")

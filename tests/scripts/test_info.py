@@ -541,3 +541,21 @@ def test_an_evaluation_folder_being_written_again_says_so(files, capsys):
         assert "these are the earlier evaluation's figures until it finishes" in out.splitlines()[-1]
         rc, out, _ = cli(capsys, "--json", files["eval"] / "metrics.json")
         assert rc == 0 and json.loads(out)["in_use_by"].startswith(f"process {os.getpid()} ")
+
+
+def test_json_nested_too_deep_is_named_not_a_traceback(tmp_path, capsys):
+    # json's decoder recurses: a damaged file of deeply nested brackets raised RecursionError (exit 1, traceback)
+    deep = "[" * 100_000 + "]" * 100_000
+    (tmp_path / "ev").mkdir()
+    (tmp_path / "ev" / "metrics.json").write_text(deep)
+    (tmp_path / "r.h5.parts").mkdir()
+    (tmp_path / "r.h5.parts" / "manifest.json").write_text(deep)
+    rc, out, err = cli(capsys, tmp_path / "ev", tmp_path / "r.h5.parts")
+    assert rc == 2 and out == ""
+    assert [line.split(" (")[0] for line in err.splitlines()] == [
+        f"cmax: error: {tmp_path / 'ev' / 'metrics.json'}: not JSON",
+        f"cmax: error: {tmp_path / 'r.h5.parts' / 'manifest.json'}: not JSON"], err
+    (tmp_path / "ev2" / ".evaluate_parts").mkdir(parents=True)  # a damaged line is no finished window
+    (tmp_path / "ev2" / ".evaluate_parts" / "windows.jsonl").write_text('{"k": 0}\n' + deep + "\n")
+    rc, out, err = cli(capsys, tmp_path / "ev2")
+    assert rc == 0 and "an unfinished evaluation: 1 window done" in out, (out, err)
