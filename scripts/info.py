@@ -211,7 +211,7 @@ def _mvsec_data(path: Path, f: h5py.File) -> dict:
             entry["grayscale_frames"] = int(_shaped(path, group["image_raw_ts"], 1, "(M,)").shape[0])
         entry["imu"] = isinstance(group.get("imu"), h5py.Dataset)
         if entry["imu"] and isinstance(group.get("imu_ts"), h5py.Dataset):
-            entry.update(_imu(group["imu"][()], group["imu_ts"][()]))
+            entry.update(_imu(group["imu"][()], _shaped(path, group["imu_ts"], 1, "(K,)")[()]))
         cams[cam] = entry
     return {"kind": "mvsec_data", "cameras": cams, "warnings": warnings}
 

@@ -169,6 +169,8 @@ def test_an_imu_with_bad_samples(tmp_path, capsys):
     ("davis/left/image_raw", np.zeros((2, 3), np.uint8), "davis/left/image_raw: must have shape (M, H, W), got (2, 3)"),
     ("davis/left/image_raw_ts", 1.0, "davis/left/image_raw_ts: must have shape (M,), got ()"),
     ("davis/left/pose_ts", 1.0, "davis/left/pose_ts: must have shape (M,), got ()"),
+    # (was read as 6 IMU samples: the times raveled)
+    ("davis/left/imu_ts", np.zeros((3, 2)), "davis/left/imu_ts: must have shape (K,), got (3, 2)"),
 ])
 def test_mvsec_files_of_another_shape(tmp_path, capsys, key, value, message):
     """A data or ground-truth file whose datasets have another shape is an error naming the file, the key and
@@ -177,6 +179,9 @@ def test_mvsec_files_of_another_shape(tmp_path, capsys, key, value, message):
     with h5py.File(path, "w") as f:
         if key == "davis/left/pose_ts":
             f["davis/left/pose"] = np.zeros((3, 4, 4))
+        elif key == "davis/left/imu_ts":
+            f["davis/left/imu"] = np.zeros((3, 6))
+            f["davis/left/events"] = np.array([[1.0, 1.0, 10.0, 1.0], [2.0, 2.0, 10.2, -1.0]])
         elif key != "davis/left/events":
             f["davis/left/events"] = np.array([[1.0, 1.0, 10.0, 1.0], [2.0, 2.0, 10.2, -1.0]])
         f[key] = value
