@@ -345,7 +345,9 @@ def test_demo_mvsec_rectifies_with_maps_computed_from_a_calibration_without_map_
     text = camchain.read_text()
     start = text.index("distortion_coeffs")
     end = text.index("]", start)
-    camchain.write_text(text[:start] + "distortion_coeffs: [5.0, -9.0, 9.0, -9.0" + text[end:])
+    # (k1 = -5: theta_d stops increasing at 0.26 rad, reaching 0.17, well inside the sensor's raw radii; the
+    # (5, -9, 9, -9) first used here has an inverse over the sensor, which the bracketed undistortion finds)
+    camchain.write_text(text[:start] + "distortion_coeffs: [-5.0, 0.0, 0.0, 0.0" + text[end:])
     capsys.readouterr()
     (name, paths), = _mvsec_inputs(root, all_windows=True)
     said = capsys.readouterr().out
