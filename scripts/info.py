@@ -21,9 +21,6 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-#: the lock file an evaluation holds in its --out folder while it runs (``eval.evaluate.LOCK_FILE``)
-EVALUATE_LOCK = ".evaluate.lock"
-
 __all__ = ["InfoError", "describe", "format_info", "jsonable"]
 
 
@@ -442,6 +439,13 @@ def _parts(path: Path) -> dict:
             **_in_use(lock_path_for(path.with_name(path.name[:-len(".parts")])))}
 
 
+def _evaluation_in_use(folder: Path) -> dict:
+    """:func:`_in_use` of the lock an evaluation holds in its ``--out`` folder while it runs."""
+    from eval.evaluate import LOCK_FILE
+
+    return _in_use(folder / LOCK_FILE)
+
+
 def _in_use(lock: Path) -> dict:
     """``{"in_use_by": WHO, "lock": LOCK}`` where another process holds the lock file ``lock`` now (a run under
     way: :func:`cmax.locks.held_by`), else ``{"in_use_by": None}`` (a killed run's lock file locks nothing)."""
@@ -463,7 +467,7 @@ def describe(path: str | os.PathLike, time_unit: str | None = None) -> dict:
         raise InfoError(f"{path}: no such file or folder")
     if path.is_dir():
         if (path / "metrics.json").is_file():
-            facts = {**_evaluation(path), **_in_use(path / EVALUATE_LOCK)}
+            facts = {**_evaluation(path), **_evaluation_in_use(path)}
         elif (path / "checkpoint.pt").is_file():
             facts = _training_run(path)
         elif any(path.glob("*camchain*.yaml")) or (path / "calib.txt").is_file():
@@ -472,7 +476,7 @@ def describe(path: str | os.PathLike, time_unit: str | None = None) -> dict:
             facts = _parts(path)
         elif (path / ".evaluate_parts").is_dir():
             done = _windows_done(path / ".evaluate_parts" / "windows.jsonl")
-            facts = {"kind": "unfinished_evaluation", "windows_done": done, **_in_use(path / EVALUATE_LOCK)}
+            facts = {"kind": "unfinished_evaluation", "windows_done": done, **_evaluation_in_use(path)}
         elif (path / "forward_timestamps.txt").is_file() or (
                 path.name == "forward" and (path.parent / "forward_timestamps.txt").is_file()):
             facts = _flow_gt(path)
@@ -495,7 +499,7 @@ def describe(path: str | os.PathLike, time_unit: str | None = None) -> dict:
           or (path.suffix.lower() == ".txt" and _looks_like_spans(path))):  # (DSEC's windows)
         facts = _timestamps(path)
     elif path.name == "metrics.json":  # (an evaluation's file: its folder's facts, as for the folder itself)
-        facts = {**_evaluation(path.parent), **_in_use(path.parent / EVALUATE_LOCK)}
+        facts = {**_evaluation(path.parent), **_evaluation_in_use(path.parent)}
     elif path.suffix.lower() == ".json":  # (was tried as HDF5: "not an .npz, .txt, .pt, .yaml or HDF5 file")
         raise InfoError(f"{path}: a JSON file that is no evaluation's metrics.json (cmax info reads an evaluation's "
                         "metrics.json, or its folder)")
