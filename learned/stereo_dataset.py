@@ -73,17 +73,26 @@ GAP_MIN_EVENTS = 200
 GAP_RATIO = 0.1
 
 
+GAP_STEPS = 4
+"""The bins of :func:`_right_gap` slide by ``1 / GAP_STEPS`` of their width, so a gap of ``1 + 1 / GAP_STEPS``
+bins or more always fills one (bins laid end to end missed a gap of up to two bins that straddled an edge)."""
+
+
 def _right_gap(left: MvsecData, right: MvsecData, t0: float, t1: float) -> tuple[float, float, int, int] | None:
-    """The first stretch of ``[t0, t1]`` (bins of about :data:`GAP_BIN_S`, 4-200 of them) where the left
-    camera has at least :data:`GAP_MIN_EVENTS` events and the right under :data:`GAP_RATIO` times its
-    share of them (the two cameras' overall ratio): ``(start, end, left events, right events)``, or None.
-    Event counts come from bisections of the time columns, not from reading the events."""
+    """The first stretch of ``[t0, t1]`` (bins of about :data:`GAP_BIN_S`, 4-200 of them, sliding by
+    ``1 / GAP_STEPS`` of a bin) where the left camera has at least :data:`GAP_MIN_EVENTS` events and the right
+    under :data:`GAP_RATIO` times its share of them (the two cameras' overall ratio): ``(start, end, left
+    events, right events)``, or None. The stretch is the flagged bins' union less its ends' steps where the
+    right camera is not short of events. Event counts come from bisections of the time columns, not from
+    reading the events."""
     bins = int(np.clip(np.ceil((t1 - t0) / GAP_BIN_S), 4, 200))
-    edges = np.linspace(t0, t1, bins + 1)
+    k = GAP_STEPS
+    edges = np.linspace(t0, t1, bins * k + 1)
     edges[-1] = np.nextafter(t1, np.inf)
-    nl = np.diff([left.search_time(t) for t in edges])
-    nr = np.diff([right.search_time(t) for t in edges])
-    share = nr.sum() / max(nl.sum(), 1)
+    cl = np.asarray([left.search_time(t) for t in edges], dtype=np.int64)
+    cr = np.asarray([right.search_time(t) for t in edges], dtype=np.int64)
+    share = (cr[-1] - cr[0]) / max(int(cl[-1] - cl[0]), 1)
+    nl, nr = cl[k:] - cl[:-k], cr[k:] - cr[:-k]  # bin i spans steps i .. i + k - 1
     bad = np.flatnonzero((nl >= GAP_MIN_EVENTS) & (nr < GAP_RATIO * share * nl))
     if bad.size == 0:
         return None
@@ -91,7 +100,17 @@ def _right_gap(left: MvsecData, right: MvsecData, t0: float, t1: float) -> tuple
     flagged = set(bad.tolist())
     while b + 1 in flagged:
         b += 1
-    return float(edges[a]), float(min(edges[b + 1], t1)), int(nl[a:b + 1].sum()), int(nr[a:b + 1].sum())
+    first, last = a, b + k - 1  # the steps the flagged bins cover
+
+    def short(j: int) -> bool:  # step j: the right camera short of events there too
+        return bool(cr[j + 1] - cr[j] < GAP_RATIO * share * (cl[j + 1] - cl[j]))
+
+    while first < last and not short(first):
+        first += 1
+    while last > first and not short(last):
+        last -= 1
+    return (float(edges[first]), float(min(edges[last + 1], t1)), int(cl[last + 1] - cl[first]),
+            int(cr[last + 1] - cr[first]))
 
 
 def check_stereo_file(left_path: str | os.PathLike, right_path: str | os.PathLike | None = None,

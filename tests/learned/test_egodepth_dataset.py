@@ -129,6 +129,18 @@ def test_unsynchronised_or_truncated_right_events(seq, tmp_path):
     with pytest.warns(UserWarning, match=r"holed_data.hdf5: davis/right/events: 0 events in "
                                          r"\[[\d.]+, [\d.]+\] s, where .* has \d+ .*a gap in the right"):
         assert len(_dataset(seq, files=holed)) > 0  # a warning: the file still trains
+    # a gap of 1.25 bins that fills none of the four bins laid end to end (right events left in 60 % and
+    # 15 % of the two it straddles) is found by the sliding bins, and named with the times of the gap
+
+    def straddling(e):
+        t = e[:, 2]
+        w = (t[-1] - t[0]) / 4
+        a, b = t[0] + 0.6 * w, t[0] + 1.85 * w
+        return e[(t < a) | (t > b)]
+
+    straddled = _copy_events(paths["data"], tmp_path / "straddled_data.hdf5", right_fn=straddling)
+    with pytest.warns(UserWarning, match=r"straddled_data.hdf5: davis/right/events: 0 events in .*a gap in the "):
+        assert len(_dataset(seq, files=straddled)) > 0
     # left and right from separate files: the right file named in the error
     right_file = _copy_events(paths["data"], tmp_path / "r_data.hdf5", right_fn=shifted)
     with pytest.raises(MvsecFormatError, match=r"r_data.hdf5: davis/right/events"):
