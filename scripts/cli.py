@@ -108,7 +108,7 @@ from cmax.result_file import (
     summarize,
 )
 from cmax.stereo import DEPTH_METHODS, DEPTH_SAMPLINGS, MATCH_WINDOWS
-from cmax.stereo_sync import SYNC_TOLERANCE_S, check_stereo_sync, sync_note
+from cmax.stereo_sync import SYNC_TOLERANCE_S, check_stereo_sync, event_span, sync_note
 from eval.evaluate import EvaluationError, evaluate_flow
 from eval.protocols import PROTOCOLS
 from eval.tables import FLOW_SEQUENCES, TableError, load_results, results_tables, tables_from_dirs, write_text_atomic
@@ -735,8 +735,9 @@ def _calib_error(path: Path, exc: Exception) -> str:
 
 
 def _check_right_events(right: MvsecData, left: MvsecData, max_offset_s: float) -> None:
-    """CliError unless the file has the right camera's events, on the left camera's clock (checked once,
-    before any window: without them every stereo window would fail; :func:`cmax.stereo_sync.check_stereo_sync`)."""
+    """CliError unless the file has the right camera's events, over the left camera's time (their spans
+    overlap) and on its clock (checked once, before any window: without them every stereo window would
+    fail; :func:`cmax.stereo_sync.check_stereo_sync`)."""
     try:
         try:
             n = right.num_events
@@ -745,6 +746,12 @@ def _check_right_events(right: MvsecData, left: MvsecData, max_offset_s: float) 
         if n == 0:
             raise CliError(f"--method stereo-egomotion needs the right camera's events: {right.path}: "
                            "davis/right/events holds no events")
+        (l0, l1), (r0, r1) = event_span(left), event_span(right)
+        if r1 < l0 or r0 > l1:  # every window would be flagged no_right_events (and the clock check skipped)
+            raise CliError(f"--method stereo-egomotion: {right.path}: davis/right/events span [{r0:.6f}, {r1:.6f}] "
+                           f"s, {left.path}: davis/left/events [{l0:.6f}, {l1:.6f}] s: the cameras share no time "
+                           "(the right camera of another recording, or on another clock); no window would have "
+                           "right events")
         try:
             est = check_stereo_sync(left, right, max_offset_s)
         except MvsecFormatError as exc:

@@ -338,6 +338,22 @@ def test_stereo_needs_the_right_cameras_events_up_front(sim, tmp_path, capsys):
         assert not out.exists() and not (tmp_path / f"{name}.h5.parts").exists()
 
 
+def test_stereo_right_events_that_share_no_time_with_the_left_are_an_error(sim, tmp_path, capsys):
+    # (a right stream 1000 s late: every window had no right events, flagged, and the run ended rc 0)
+    def late_right(f):
+        ev = f["davis/right/events"]
+        e = ev[...]
+        e[:, 2] += 1000.0
+        ev[...] = e
+
+    data = _copy_with(sim["data"], tmp_path / "late_data.hdf5", late_right)
+    out = tmp_path / "late.h5"
+    rc, _, err = cli(capsys, "solve", data, "--out", out, "--method", "stereo-egomotion", "--calib",
+                     sim["camchain"], "--no-progress", "--frame-step", 6)
+    assert rc == 2 and "late_data.hdf5: davis/right/events span" in err and "share no time" in err, err
+    assert not out.exists()
+
+
 def test_a_corrupt_row_flags_its_window_and_the_run_goes_on(sim, tmp_path, capsys):
     def nan_row(f):
         ev = f["davis/left/events"]
