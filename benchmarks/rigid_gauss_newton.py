@@ -234,7 +234,8 @@ class _Level:
         rmax = solver._rho_max()
         self.lo = np.array([self.f * a for a, _ in bw] + [-2.0] * 3 + [0.0] * self.npatch)
         self.hi = np.array([self.f * b for _, b in bw] + [2.0] * 3 + [self.f * rmax] * self.npatch)
-        self.evals = 0
+        self._evals = [0]
+        self._objective = solver._rigid_objective(self.level, self.field, self._evals)
         self.gn_evals = 0
 
     def pack(self, w, m, rho) -> np.ndarray:
@@ -252,18 +253,14 @@ class _Level:
         s, g = charbonnier_smoothness(z[6:].reshape((1,) + self.grid.grid_shape), c.depth_smooth_eps, weight)
         return s, g.ravel(), _smoothness_curvature(z[6:], self.grid.grid_shape, c.depth_smooth_eps, weight)
 
+    @property
+    def evals(self) -> int:
+        """Loss evaluations so far (:meth:`value_grad` calls)."""
+        return self._evals[0]
+
     def value_grad(self, z):
-        """The level's objective and its gradient in z (as the solver's L-BFGS-B sees them)."""
-        self.evals += 1
-        lv = self.level
-        w, vel, r = self.unpack(z)
-        value, gw, gvel, gr = self.field.timestamp_loss(lv.loss, lv.x, lv.y, lv.tau, lv.pol, w, vel, r, lv.scale)
-        nrm = float(np.linalg.norm(z[3:6]))
-        gm = (gvel - vel * float(vel @ gvel)) / nrm
-        s, gs, _ = self._smooth(z)
-        g = np.concatenate([gw / self.f, gm, gr.ravel() / self.f]) / lv.z
-        g[6:] += gs
-        return value / lv.z + s, g
+        """The level's objective and its gradient in z: the solver's own (``EgomotionSolver._rigid_objective``)."""
+        return self._objective(z)
 
     def gauss_newton(self, z):
         """(objective, gradient, GN Hessian) in z."""

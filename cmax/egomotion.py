@@ -604,27 +604,7 @@ class EgomotionSolver(RotationSolver):
             field = RigidField(cam, xs, ys, grid)
             npatch = field.num_patches
             gshape = grid.grid_shape
-
-            def fun(theta, level=level, field=field, npatch=npatch, gshape=gshape):
-                # theta = (fx w, m, fx rho): pixels per window, all of order one
-                counter[0] += 1
-                w, mm, r = theta[:3] / fscale, theta[3:6], theta[6:] / fscale
-                norm = float(np.linalg.norm(mm))
-                vel = mm / norm
-                # flow, loss and chain rule in one kernel call
-                value, gw, gvel, gr = field.timestamp_loss(level.loss, level.x, level.y, level.tau, level.pol, w,
-                                                           vel, r, level.scale)
-                value /= level.z
-                gw, gvel, gr = gw / level.z, gvel / level.z, gr / level.z
-                gm = (gvel - vel * float(vel @ gvel)) / norm
-                grad = np.concatenate([gw / fscale, gm, gr.ravel() / fscale])
-                if c.depth_smooth_weight > 0 and npatch > 1:
-                    s, gs = charbonnier_smoothness(theta[6:].reshape((1,) + gshape), c.depth_smooth_eps,
-                                                   c.depth_smooth_weight / npatch)
-                    value += s
-                    grad[6:] += gs.ravel()
-                return value, grad
-
+            fun = self._rigid_objective(level, field, counter)
             lo_w = np.array([b[0] for b in bounds_w])
             hi_w = np.array([b[1] for b in bounds_w])
             theta0 = np.concatenate([fscale * np.clip(omega, lo_w, hi_w), m, fscale * np.clip(rho.ravel(), 0.0, rmax)])
@@ -639,6 +619,36 @@ class EgomotionSolver(RotationSolver):
             its += int(res.nit)
             fun_value = float(res.fun)
         return omega, m, rho, prev_grid, its, fun_value
+
+    def _rigid_objective(self, level, field: RigidField, counter):
+        """``fun(theta) -> (objective, gradient)`` of one rigid level (``level``'s events, ``field`` on them), in the
+        scaled parameters theta = (fx w, m, fx rho), px per window, all of order one (v = m / |m|): the timestamp
+        loss over the level's normalisation plus the depth smoothness; each call counts one in ``counter[0]``."""
+        c = self.config
+        fscale = max(self.camera.fx, self.camera.fy)
+        npatch = field.num_patches
+        gshape = field.grid.grid_shape
+
+        def fun(theta):
+            counter[0] += 1
+            w, mm, r = theta[:3] / fscale, theta[3:6], theta[6:] / fscale
+            norm = float(np.linalg.norm(mm))
+            vel = mm / norm
+            # flow, loss and chain rule in one kernel call
+            value, gw, gvel, gr = field.timestamp_loss(level.loss, level.x, level.y, level.tau, level.pol, w,
+                                                       vel, r, level.scale)
+            value /= level.z
+            gw, gvel, gr = gw / level.z, gvel / level.z, gr / level.z
+            gm = (gvel - vel * float(vel @ gvel)) / norm
+            grad = np.concatenate([gw / fscale, gm, gr.ravel() / fscale])
+            if c.depth_smooth_weight > 0 and npatch > 1:
+                s, gs = charbonnier_smoothness(theta[6:].reshape((1,) + gshape), c.depth_smooth_eps,
+                                               c.depth_smooth_weight / npatch)
+                value += s
+                grad[6:] += gs.ravel()
+            return value, grad
+
+        return fun
 
     def _flow_solver(self) -> PatchFlowSolver:
         if self._patch_flow is None:
