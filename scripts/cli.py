@@ -2040,12 +2040,14 @@ def _run_trajectory(args) -> int:
     _out_file(args.out, example="trajectory.png")
     results = {}
     for spec in args.pred:
+        scale, path = "metric", spec
+        if path.endswith(":gt"):
+            path, scale = path[:-3], "gt"
         label, sep, rest = spec.partition("=")
-        if not sep:
-            label, rest = Path(spec).stem, spec
-        scale = "metric"
-        if rest.endswith(":gt"):
-            rest, scale = rest[:-3], "gt"
+        if not sep or Path(path).is_file():  # (a bare path: one with an '=' in it, runs/lr=1e-3/r.h5, too)
+            label, rest = Path(path).stem, path
+        elif rest.endswith(":gt"):
+            rest = rest[:-3]
         if not label or not rest:
             raise CliError(f"--pred {spec!r}: expected LABEL=RESULT.h5")
         if label in results:

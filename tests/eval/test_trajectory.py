@@ -181,6 +181,21 @@ def test_cli_trajectory(seq, tmp_path, capsys):
     assert main(["trajectory", "--gt", str(seq["gt"]), "--pred", str(same), "--out", str(out)]) == 0
 
 
+def test_cli_trajectory_bare_path_with_an_equals_sign(seq, tmp_path, capsys):
+    """A bare --pred path with '=' in a folder name (runs/lr=1e-3/r.h5) is that file, labelled by its name; it was
+    split at the '=' into the label 'runs/lr' and a file '1e-3/r.h5' that does not exist."""
+    from scripts.cli import main
+
+    (tmp_path / "lr=1e-3").mkdir()
+    exact = _gt_result(seq, tmp_path / "lr=1e-3" / "exact.h5")
+    out = tmp_path / "t.png"
+    for spec in (str(exact), f"{exact}:gt"):
+        assert main(["trajectory", "--gt", str(seq["gt"]), "--pred", spec, "--out", str(out)]) == 0
+        assert "cmax trajectory: exact: " in capsys.readouterr().out
+    assert main(["trajectory", "--gt", str(seq["gt"]), "--pred", f"net={exact}:gt", "--out", str(out)]) == 0
+    assert "cmax trajectory: net: " in capsys.readouterr().out
+
+
 @pytest.mark.parametrize("key", ["angular_velocity_rad_per_s", "linear_velocity"])
 def test_velocities_of_another_shape_name_the_file_and_key(tmp_path, key):
     """(K, 2) velocities: the file, the key and the shapes are named (the message was se3's "w must have shape
