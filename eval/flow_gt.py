@@ -75,7 +75,9 @@ def propagate_flow_gt(flow_dist_ts, get_flow: Callable[[int], np.ndarray], t0_s:
     Args:
         flow_dist_ts: (F,) GT timestamps in seconds, strictly increasing.
         get_flow: ``get_flow(i)`` -> (2, H, W) displacement in pixels from ``flow_dist_ts[i]`` to
-            ``flow_dist_ts[i+1]`` (for example :meth:`eval.mvsec_gt.MvsecGT.flow_dist`).
+            ``flow_dist_ts[i+1]`` (for example :meth:`eval.mvsec_gt.MvsecGT.flow_dist`), for ``i`` up to F - 1:
+            the last frame, as MVSEC's files hold one per stamp, is read only by the window
+            ``[flow_dist_ts[-2], flow_dist_ts[-1]]``, for its masks (its step has zero length).
         t0_s, t1_s: window in seconds, ``t1_s > t0_s``.
     Returns:
         flow_px: (2, H, W) float64 displacement in pixels over the window (0 where no GT).
@@ -131,17 +133,14 @@ def propagate_flow_gt(flow_dist_ts, get_flow: Callable[[int], np.ndarray], t0_s:
 
     step(f, (ts[k + 1] - t0) / gt_dt)
     j = k + 1
-    while True:
-        if j + 1 >= ts.shape[0]:
-            # EV-FlowNet would index past the end here (a window ending exactly at the last GT stamp
-            # after a whole first interval still samples the next, zero-length interval).
-            raise FlowGTError(f"window [{t0!r}, {t1!r}] needs GT interval {j}, past the last one "
-                              f"({ts.shape[0] - 2})")
-        if not ts[j + 1] < t1:
-            break
+    while j + 1 < ts.shape[0] and ts[j + 1] < t1:
         step(_flow(get_flow, j, shape), 1.0)
         j += 1
-    step(_flow(get_flow, j, shape), (t1 - ts[j]) / (ts[j + 1] - ts[j]))
+    # j + 1 is past the last stamp only for the window [gt_ts[-2], gt_ts[-1]] (t1 <= gt_ts[-1] above): its last
+    # step is the zero-length one every window of exactly one GT interval takes, on flow frame j (the files hold
+    # a flow frame per stamp), weight 0. (EV-FlowNet indexes past the end there; this raised, and the window
+    # the GT covers was left out as outside_gt.)
+    step(_flow(get_flow, j, shape), 0.0 if j + 1 >= ts.shape[0] else (t1 - ts[j]) / (ts[j + 1] - ts[j]))
     dx = (x - x0).astype(np.float64)
     dy = (y - y0).astype(np.float64)
     dx[~x_mask] = 0.0

@@ -172,10 +172,32 @@ def test_errors_outside_gt_range():
         propagate_flow_gt(ts, g, 0.05, 0.31)
     with pytest.raises(FlowGTError, match="t1 > t0"):
         propagate_flow_gt(ts, g, 0.05, 0.05)
-    with pytest.raises(FlowGTError, match="past the last one"):
-        propagate_flow_gt(ts, g, 0.2, 0.3)  # whole last interval, then a zero-length step past the end
     with pytest.raises(FlowGTError, match="strictly increasing"):
         propagate_flow_gt(np.array([0.0, 0.1, 0.1]), g, 0.0, 0.05)
+
+
+def test_window_of_the_last_gt_interval():
+    """The window [gt_ts[-2], gt_ts[-1]] lies inside the GT: it is propagated as every window of exactly one GT
+    interval is (the whole interval, then the zero-length step on the next flow frame, which masks), not
+    refused as needing an interval past the last one (as it was: the last frame window of a sequence whose
+    frames are at the GT times was left out as outside_gt)."""
+    ts = np.array([0.0, 0.1, 0.2, 0.3])
+    flows = const_flows(4, 1.0, -2.0)
+    flows[2, 0], flows[2, 1] = 3.0, 0.5
+    flows[3, :, :, :5] = 0.0  # no GT in frame 3's first columns: the zero-length step masks what lands there
+    flow, valid = propagate_flow_gt(ts, getter(flows), 0.2, 0.3)
+    # the same window of a GT that goes on for one more interval: the stamps after t1 change nothing
+    longer = np.concatenate([flows, flows[3:]])
+    ref, ref_valid = propagate_flow_gt(np.append(ts, 0.4), getter(longer), 0.2, 0.3)
+    np.testing.assert_array_equal(flow, ref)
+    np.testing.assert_array_equal(valid, ref_valid)
+    lands = np.rint(np.arange(W) + 3.0)  # frame 3 sampled at x + 3: columns < 5 have no GT, > W - 1 are outside
+    kept = (lands >= 5) & (lands <= W - 1)
+    rows = np.rint(np.arange(H) + 0.5) <= H - 1  # (half to even: row 9 lands on 10, outside)
+    np.testing.assert_array_equal(valid, rows[:, None] & kept[None, :])
+    np.testing.assert_allclose(flow[0][valid], 3.0)
+    np.testing.assert_allclose(flow[1][valid], 0.5)
+    assert not np.any(flow[:, ~valid])
 
 
 def test_bad_flow_shape_and_resolution_change():
