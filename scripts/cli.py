@@ -1221,6 +1221,13 @@ def _add_evaluate(p: argparse.ArgumentParser) -> None:
     p.add_argument("--protocol", choices=sorted(PROTOCOLS), default="standard",
                    help="flow protocol (default standard: EE > 3 px outliers, full frame minus the hood; "
                         "evflownet: EV-FlowNet's script)")
+    p.add_argument("--protocol-set", action="append", default=[], metavar="FIELD=VALUE", dest="protocol_settings",
+                   help="change one setting of the --protocol preset, repeatable: a field of "
+                        "eval.protocols.FlowProtocol, the value a Python literal or a bare word, e.g. "
+                        "--protocol-set event_mask=uint8 (EV-FlowNet's uint8-scaled event mask), "
+                        "valid_gt=both_nonzero, outlier=ee_gt_3_and_rel, 'crop=(2, 45, 256, 256)', hood_row=None; "
+                        "the protocol is then "
+                        "named PRESET+FIELD=VALUE... (in metrics.json and the tables) unless name=... is given")
     p.add_argument("--out", required=True, metavar="DIR", help="folder for metrics.json and figures/")
     p.add_argument("--resume", action="store_true", help="reuse the finished windows of an earlier run")
     p.add_argument("--overwrite", action="store_true",
@@ -1261,13 +1268,54 @@ def _print_pose_scores(m: dict) -> None:
               + (f"; median {_fmt(e['arre_median_rad'], 5)} rad" if "arre_median_rad" in e else ""))
 
 
+def _protocol_with_settings(name: str, settings):
+    """The ``--protocol`` preset with the ``--protocol-set FIELD=VALUE`` items applied (the last item of a field
+    wins, as ``--set``'s), named ``PRESET+FIELD=VALUE...`` for the settings it changed unless ``name=`` is one of
+    them (so that ``cmax tables`` does not put it beside the preset's own results); CliError naming the item for
+    an unknown field or a value the protocol refuses."""
+    from eval.protocols import FlowProtocol, ProtocolError, get_protocol
+
+    base = get_protocol(name)
+    if not settings:
+        return name
+    fields = [f.name for f in dataclasses.fields(FlowProtocol)]
+    changes = {}
+    for item in settings:
+        field, sep, text = item.partition("=")
+        field = field.strip()
+        if not sep or not field:
+            raise CliError(f"--protocol-set {item!r}: expected FIELD=VALUE")
+        if field not in fields:
+            raise CliError(f"--protocol-set {item!r}: FlowProtocol has no field {field!r}; its fields: "
+                           f"{', '.join(fields)}")
+        try:
+            value = ast.literal_eval(text.strip())
+        except (ValueError, SyntaxError):
+            value = text.strip()  # a bare word: event_mask=uint8
+        if field == "name" and not isinstance(value, str):
+            value = text.strip()
+        changes[field] = value
+    try:
+        protocol = dataclasses.replace(base, **changes)
+    except (ProtocolError, ValueError, TypeError) as exc:
+        raise CliError(f"--protocol-set: {exc}") from exc
+    if "name" not in changes:
+        now, was = protocol.to_dict(), base.to_dict()
+        changed = [f"{f}={str(now[f]).replace(' ', '')}" for f in fields if f != "name" and now[f] != was[f]]
+        protocol = dataclasses.replace(protocol, name="+".join([name, *changed]))
+    if not protocol.name.strip():
+        raise CliError("--protocol-set name=...: the protocol's name must not be empty")
+    return protocol
+
+
 def _run_evaluate(args) -> int:
     if args.figures < 0:
         raise CliError(f"--figures must be >= 0, got {args.figures}")
     _out_folder(args.out)
     if args.resume and args.overwrite:
         raise CliError("--resume and --overwrite exclude each other")
-    m = evaluate_flow(args.data, args.gt, args.pred, args.dt, args.protocol, args.out, method=args.method,
+    protocol = _protocol_with_settings(args.protocol, args.protocol_settings)
+    m = evaluate_flow(args.data, args.gt, args.pred, args.dt, protocol, args.out, method=args.method,
                       sequence=args.sequence, resume=args.resume, progress=not args.no_progress,
                       section="all" if args.all_windows else "auto", figures=args.figures,
                       check_names=not args.no_name_check, overwrite=args.overwrite)

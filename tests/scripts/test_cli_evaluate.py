@@ -129,6 +129,32 @@ def test_evaluate_resume_and_protocol(evaluated, capsys):
     assert rc == 2 and "does not fit a 30x40 frame" in err
 
 
+def test_evaluate_protocol_set_changes_and_names_the_protocol(evaluated, tmp_path, capsys):
+    """``--protocol-set FIELD=VALUE`` scores under the changed preset (MVSEC.md's variants from the command line):
+    every pixel's EE is 1 px, so a 0.5 px threshold makes 100 % outliers; the protocol is renamed, so that
+    ``cmax tables`` will not put it beside the preset's results; bad items name themselves."""
+    seq, pred, out, *_ = evaluated
+    base = ["evaluate", "--data", seq["data"], "--gt", seq["gt"], "--pred", pred, "--dt", 1, "--no-progress",
+            "--method", "strict", "--sequence", "indoor_flying1", "--all-windows", "--figures", 0]
+    rc, stdout, err = cli(capsys, *base, "--out", tmp_path / "strict", "--protocol-set", "outlier_px=0.5",
+                          "--protocol-set", "valid_gt=both_nonzero")
+    assert rc == 0, err
+    name = "standard+valid_gt=both_nonzero+outlier_px=0.5"
+    assert f"protocol {name}: AEE 1.000 px, 100.00 % outliers over 16 of 16" in stdout
+    m = json.loads((tmp_path / "strict" / "metrics.json").read_text())
+    assert m["protocol"]["name"] == name and m["protocol"]["outlier_px"] == 0.5
+    assert m["protocol"]["valid_gt"] == "both_nonzero" and m["protocol"]["hood_row"] == 193  # the rest: the preset's
+    rc, _, err = cli(capsys, "tables", out, tmp_path / "strict")
+    assert rc == 2 and "different protocols" in err and name in err
+    rc, stdout, err = cli(capsys, *base, "--out", tmp_path / "named", "--protocol-set", "outlier_px=0.5",
+                          "--protocol-set", "name=strict")
+    assert rc == 0 and "protocol strict: AEE 1.000 px, 100.00 % outliers" in stdout
+    for item, why in (("foo=1", "FlowProtocol has no field 'foo'"), ("event_mask=bogus", "event_mask='bogus'"),
+                      ("outlier_px", "expected FIELD=VALUE"), ("name=", "must not be empty")):
+        rc, _, err = cli(capsys, *base, "--out", tmp_path / "bad", "--protocol-set", item)
+        assert rc == 2 and why in err and not (tmp_path / "bad").exists(), (item, err)
+
+
 def test_an_earlier_evaluation_of_other_inputs_is_kept_unless_overwrite(evaluated, tmp_path, capsys):
     seq, pred, out, rc, _, _ = evaluated
     assert rc == 0
