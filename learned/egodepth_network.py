@@ -29,7 +29,7 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 from ._checks import is_count, is_number
-from .network import FlowNet
+from .network import FlowNet, _global_rng_kept
 
 __all__ = ["EgoDepthNet"]
 
@@ -70,9 +70,10 @@ class EgoDepthNet(FlowNet):
         self.pose_channels = pc = 4 * self.base_channels if pose_channels is None else int(pose_channels)
         convs = []
         cin = 8 * self.base_channels
-        for k in range(_POSE_STAGES):
-            convs.append(nn.Conv2d(cin, 6 if k == _POSE_STAGES - 1 else pc, 3, stride=2, padding=1))
-            cin = pc
+        with _global_rng_kept():  # (the seeded reset_parameters below draws the weights)
+            for k in range(_POSE_STAGES):
+                convs.append(nn.Conv2d(cin, 6 if k == _POSE_STAGES - 1 else pc, 3, stride=2, padding=1))
+                cin = pc
         self.pose = nn.ModuleList(convs)
         self._pose_built = True
         self.reset_parameters(seed)

@@ -40,6 +40,14 @@ WIDTHS = {"full": 64, "half": 32, "quarter": 16}
 _DIVISOR = 16
 
 
+def _global_rng_kept():
+    """A context in which torch's global CPU RNG is saved and restored: ``nn.Conv2d``'s constructor draws
+    its default initialisation from that RNG, which :meth:`FlowNet.reset_parameters` then overwrites from
+    the network's own seed. Without it, building a network advanced the global RNG (a later
+    ``torch.rand`` drew other numbers than without the network), which the class says it does not touch."""
+    return torch.random.fork_rng(devices=[])
+
+
 def count_parameters(model: nn.Module) -> int:
     """Number of trainable parameters."""
     return sum(p.numel() for p in model.parameters() if p.requires_grad)
@@ -105,20 +113,21 @@ class FlowNet(nn.Module):
         num_residual = int(num_residual)
         self.max_flow_px_per_bin = None if max_flow_px_per_bin is None else float(max_flow_px_per_bin)
         enc = [c, 2 * c, 4 * c, 8 * c]
-        self.encoder = nn.ModuleList()
-        cin = self.num_bins
-        for cout in enc:
-            self.encoder.append(nn.Conv2d(cin, cout, 3, stride=2, padding=1))
-            cin = cout
-        self.residual = nn.Sequential(*[_ResidualBlock(8 * c) for _ in range(num_residual)])
-        dec = [4 * c, 2 * c, c, c // 2]
-        skips = enc[::-1]  # 8c, 4c, 2c, c: the encoder outputs from coarse to fine
-        self.decoder = nn.ModuleList()
-        cin = 8 * c
-        hc = self.head_channels
-        for k, cout in enumerate(dec):
-            self.decoder.append(_DecoderStage(cin + skips[k], cout, hc))
-            cin = cout + hc  # features + the predicted flow
+        with _global_rng_kept():
+            self.encoder = nn.ModuleList()
+            cin = self.num_bins
+            for cout in enc:
+                self.encoder.append(nn.Conv2d(cin, cout, 3, stride=2, padding=1))
+                cin = cout
+            self.residual = nn.Sequential(*[_ResidualBlock(8 * c) for _ in range(num_residual)])
+            dec = [4 * c, 2 * c, c, c // 2]
+            skips = enc[::-1]  # 8c, 4c, 2c, c: the encoder outputs from coarse to fine
+            self.decoder = nn.ModuleList()
+            cin = 8 * c
+            hc = self.head_channels
+            for k, cout in enumerate(dec):
+                self.decoder.append(_DecoderStage(cin + skips[k], cout, hc))
+                cin = cout + hc  # features + the predicted flow
         self.reset_parameters(seed)
 
     def reset_parameters(self, seed: int = 0) -> None:

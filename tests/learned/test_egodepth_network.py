@@ -92,3 +92,16 @@ def test_seeded_init_and_bad_arguments():
                       ("rotation_scale", True), ("translation_scale", float("inf")), ("max_disparity_px", "256")):
         with pytest.raises(ValueError, match=rf"^{name} must be a (finite )?number"):  # (float() took text, True)
             EgoDepthNet(5, base_channels=4, **{name: bad})
+
+
+def test_building_the_network_leaves_the_global_rng_as_it_was():
+    """As FlowNet: neither the shared layers nor the pose head advance torch's global RNG (the weights come from
+    the seed alone)."""
+    torch.manual_seed(5)
+    want = torch.rand(4)
+    torch.manual_seed(5)
+    a = EgoDepthNet(5, base_channels=4, seed=3).state_dict()
+    assert torch.equal(torch.rand(4), want)
+    torch.manual_seed(6)
+    b = EgoDepthNet(5, base_channels=4, seed=3).state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)

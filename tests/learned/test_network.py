@@ -141,3 +141,13 @@ def test_max_flow_px_per_bin_is_a_finite_positive_number(value):
                                          rf"{re.escape(repr(value))}$"):
         FlowNet(3, base_channels=4, max_flow_px_per_bin=value)
     assert FlowNet(3, base_channels=4, max_flow_px_per_bin=2).max_flow_px_per_bin == 2.0
+
+
+def test_building_a_network_leaves_the_global_rng_as_it_was():
+    """The layers' default init draws from torch's global RNG; the network (seeded from its own generator)
+    must not advance it: a torch.rand after building it draws what it would have drawn without it."""
+    torch.manual_seed(5)
+    want = torch.rand(4)
+    torch.manual_seed(5)
+    FlowNet(9, base_channels=4, seed=3)
+    assert torch.equal(torch.rand(4), want)
