@@ -14,6 +14,13 @@ scale's own grid):
 4. feed the per-event flow to the timestamp loss (:func:`learned.torch_loss.timestamp_loss`, backend
    selector: numba on CPU, torch on GPU, by default), reduced as the mean over the samples.
 
+Normalisation (a departure from the paper's text): the paper's eq. 7 is the plain sum of ``T_+^2 + T_-^2``
+over the pixels (``normalize=False``). The default (``True`` / ``"touched"``) divides each reference time's
+sum by its number of (pixel, polarity) cells with weight, the documented normalisation that
+../shared/DESIGN.md asks of the loss kernels (a plain sum falls whenever the flow pushes events out of the
+image). Where this package's notes speak of "the paper's settings" or "the paper's loss", they mean the
+paper's loss with that count (``learned/train.py``).
+
 Smoothness (eq. 9, :func:`charbonnier_smoothness_torch`): the definition of
 :func:`cmax.smoothness.charbonnier_smoothness` (4-neighbourhood, every ordered pair,
 ``rho(a) = sqrt(a^2 + eps^2)``), applied to each scale's flow on its own grid in its own units. In
@@ -140,7 +147,8 @@ def flow_loss(flows: Sequence[Tensor], events_batch: Mapping[str, Tensor], num_b
             instead of sum (see the module docstring). scale_weights: per scale (default all 1).
         tau_refs, eps, backend: passed to :func:`learned.torch_loss.timestamp_loss`.
         normalize: ``True`` / ``"touched"``: each reference's sum divided by its number of cells with
-            weight (the paper); ``"soft"``: divided by the soft cell count (:mod:`cmax.loss_kernels`);
+            weight (the default; the paper's eq. 7 is the plain sum, ``False``: see the module
+            docstring); ``"soft"``: divided by the soft cell count (:mod:`cmax.loss_kernels`);
             ``False`` / ``"none"``: the plain sum; ``"zero_flow"``: each sample's
             loss divided by its own loss at zero flow (a constant per sample: the loss reads as the
             fraction of the zero-flow loss, and its gradient is not distorted by a count that changes
