@@ -25,6 +25,13 @@ network's disparity ``d_c,s`` (px of the scale's grid) and pose of that camera's
   monotonically with the ground-truth disparity scaled by 0 .. 3). Those terms pulled the training
   towards zero disparity, and it collapsed there. On the input grid every scale's term is lowest at
   the ground truth (12 % below zero disparity).
+  Census (departures from the paper's text): the paper encodes each pixel by the *sign* of its
+  differences to the ``W^2`` pixels of its window and gives no ``W``; the loss uses the soft census
+  ``d / sqrt(d^2 + census_beta^2)`` because the sign's derivative is 0 almost everywhere: with it the term
+  passes no gradient to the deblurring, so none to the pose (only the warp by disparity differentiates;
+  measured: a shift of the events gets an exact 0, the soft census a non-zero gradient). The centre
+  (always 0) is left out, ``W^2 - 1`` channels; ``census_window`` defaults to 7 here and to 5 in
+  :class:`learned.train_egodepth.EgoDepthConfig`.
 * **consistency**: :func:`learned.stereo_loss.lr_consistency_loss` of ``d_left,s`` and ``d_right,s``.
 * **smoothness** (eq. 9): :func:`learned.losses.charbonnier_smoothness_torch` of both disparities
   (normalised: the mean of rho, as the flow loss).

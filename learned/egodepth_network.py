@@ -14,7 +14,11 @@ predicting disparity at every decoder scale, and a pose head on the shared encod
   a 256 x 256 input) down to 1 x 1 with 6 channels (4 stride-2 stages: 16, 8, 4, 2, 1; a larger input
   is averaged over what remains), scaled: Euler angles ``(psi, beta, phi) = rotation_scale * out[:3]``
   [rad] and translation ``T = translation_scale * out[3:]`` [m] of the motion over the window
-  (conventions: :mod:`learned.egodepth_geometry`).
+  (conventions: :mod:`learned.egodepth_geometry`). The two scales are not in the paper, whose six
+  channels are the angles and the translation themselves (``rotation_scale = translation_scale = 1``):
+  they set how far one unit of the head's output turns and moves the camera (defaults 0.01 rad and
+  0.1 m), a scaling of the pose's gradient steps against the disparity's; the paper's Euler order is
+  not stated either (here ``R_z R_y R_x``).
 
 ``forward(volume)`` returns ``{"disparity": [(N, 1, H/8, W/8), (N, 1, H/4, W/4), (N, 1, H/2, W/2),
 (N, 1, H, W)] (px of each grid, coarse to fine), "pose": (N, 6)}``.

@@ -5,10 +5,12 @@ The same definition as :func:`cmax.volume.event_volume` (the tests hold them equ
     t*_i   = (B - 1) (t_i - t_0) / (t_N - t_0)
     V(x, y, t) = sum_i p_i k_b(x - x_i) k_b(y - y_i) k_b(t - t*_i),   k_b(a) = max(0, 1 - |a|)
 
-``t_0`` and ``t_N`` are the first and last event times of the window unless given; the last event has
-t* = B - 1 exactly and lands, whole, in bin B - 1. Weight outside the image (or outside the bins) is
-dropped, never wrapped. ``split_polarity=True`` gives unsigned counts, bins 0..B-1 for positive and
-B..2B-1 for negative events. A window with one event and no bounds has t* = 0 (bin 0).
+(The paper's eq. 1 writes ``(t_i - t_0) / (t_N - t_1)`` with its events numbered 1..N: both ``t_0`` and
+``t_1`` are read as the first event's time here, so that t* spans [0, B - 1].) ``t_0`` and ``t_N`` are the
+first and last event times of the window unless given; the last event has t* = B - 1 exactly and lands,
+whole, in bin B - 1. Weight outside the image (or outside the bins) is dropped, never wrapped.
+``split_polarity=True`` gives unsigned counts, bins 0..B-1 for positive and B..2B-1 for negative events.
+A window with one event and no bounds has t* = 0 (bin 0).
 
 Accumulation is in float64 by default (``accumulate_dtype``; float32 is faster on a GPU) and the result
 is float32, as in ``cmax``. Runs on any device; not differentiable (it is the network's input).
