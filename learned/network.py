@@ -14,7 +14,9 @@ Output: a list of four flows (N, 2, h, w), coarse to fine, at H/8, H/4, H/2 and 
 input resolution). Units: **pixels per bin of the scale's own grid** (a flow at H/8 is in H/8-grid
 pixels; the loss scales it by 8 when bringing it to the input resolution), (dx, dy) in channels
 (0, 1). The flow head is **linear** by default (``max_flow_px_per_bin=None``); with a number ``m`` it
-is ``m * tanh(raw / m)`` (identity near zero, saturating at +-m).
+is ``m * tanh(raw / m)`` (identity near zero, saturating at +-m), in each scale's own units: brought to
+the input resolution, the H/8 flow saturates at +-8 m px per bin, the finest at +-m. (The paper does not
+state the flow head's activation.)
 
 Everything is convolutions, concatenations and nearest upsampling, so the model runs in
 ``torch.channels_last`` memory format (``model.to(memory_format=torch.channels_last)`` and a
