@@ -12,13 +12,15 @@ predicting disparity at every decoder scale, and a pose head on the shared encod
   MVSEC's f b = 20 px m), so that training starts from plausible depths rather than 0.16 m.
 * Pose: strided ``3 x 3`` convolutions (stride 2, ReLU between) from the bottleneck (H/16: 16 x 16 for
   a 256 x 256 input) down to 1 x 1 with 6 channels (4 stride-2 stages: 16, 8, 4, 2, 1; a larger input
-  is averaged over what remains), scaled: Euler angles ``(psi, beta, phi) = rotation_scale * out[:3]``
-  [rad] and translation ``T = translation_scale * out[3:]`` [m] of the motion over the window
-  (conventions: :mod:`learned.egodepth_geometry`). The two scales are not in the paper, whose six
-  channels are the angles and the translation themselves (``rotation_scale = translation_scale = 1``):
-  they set how far one unit of the head's output turns and moves the camera (defaults 0.01 rad and
-  0.1 m), a scaling of the pose's gradient steps against the disparity's; the paper's Euler order is
-  not stated either (here ``R_z R_y R_x``).
+  is averaged over what remains; a 128 x 128 input, the kept checkpoint's training crop, has an 8 x 8
+  bottleneck, 8, 4, 2, 1, 1, and its last stage sees only its kernel's centre tap), scaled: Euler
+  angles ``(psi, beta, phi) = rotation_scale * out[:3]`` [rad] and translation
+  ``T = translation_scale * out[3:]`` [m] of the motion over the window (conventions:
+  :mod:`learned.egodepth_geometry`). The two scales are not in the paper, whose six channels are the
+  angles and the translation themselves (``rotation_scale = translation_scale = 1``): they set how far
+  one unit of the head's output turns and moves the camera (defaults 0.01 rad and 0.1 m), a scaling of
+  the pose's gradient steps against the disparity's; the paper's Euler order is not stated either (here
+  ``R_z R_y R_x``).
 
 ``forward(volume)`` returns ``{"disparity": [(N, 1, H/8, W/8), (N, 1, H/4, W/4), (N, 1, H/2, W/2),
 (N, 1, H, W)] (px of each grid, coarse to fine), "pose": (N, 6)}``.
