@@ -92,12 +92,13 @@ _pool_state: dict = {"pool": None, "size": 0, "pid": None}
 
 def _workers(n: int) -> ThreadPoolExecutor:
     """A process-wide pool of at least ``n`` threads, made on first use (again after a fork: a forked
-    child, a DataLoader worker, has the pool object but none of its threads)."""
+    child, a DataLoader worker, has the pool object but none of its threads).
+
+    A smaller pool is replaced, not shut down: another thread that has just been handed it may still be
+    submitting to it (a shut-down pool refuses with RuntimeError); its threads end once no one holds it."""
     with _pool_lock:
         st = _pool_state
         if st["pool"] is None or st["size"] < n or st["pid"] != os.getpid():
-            if st["pool"] is not None and st["pid"] == os.getpid():
-                st["pool"].shutdown(wait=False)  # a smaller pool: its idle threads end
             st.update(pool=ThreadPoolExecutor(max_workers=n, thread_name_prefix="cmax-loss"), size=n,
                       pid=os.getpid())
         return st["pool"]

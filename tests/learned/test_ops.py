@@ -393,3 +393,21 @@ def test_threads_work_in_a_forked_child():
     got = queue.get(timeout=60)
     child.join(timeout=60)
     assert child.exitcode == 0 and got == here
+
+
+def test_a_pool_handed_out_still_takes_work_after_another_call_grows_it():
+    """Two threads calling the op with different thread counts: the first is handed the pool, the second
+    then needs a larger one. The first's submits must still be taken (the smaller pool was shut down on the
+    spot: RuntimeError 'cannot schedule new futures after shutdown', the first thread's loss call failed)."""
+    from learned import ops
+
+    small = ops._workers(1)
+    grown = ops._workers(ops._pool_state["size"] + 2)
+    assert grown is not small
+    assert small.submit(lambda: 41 + 1).result(timeout=60) == 42
+    x, y, tau, pol, u, v = _window(40, 80)
+    serial = batched_timestamp_loss_op(x, y, tau, pol, u, v, [0, 30, 50, 80], H, W, reduction="none",
+                                       num_threads=1)
+    split = batched_timestamp_loss_op(x, y, tau, pol, u, v, [0, 30, 50, 80], H, W, reduction="none",
+                                      num_threads=3)
+    assert torch.equal(serial, split)
