@@ -168,7 +168,12 @@ def timestamp_loss(x: Tensor, y: Tensor, tau: Tensor, pol: Tensor, u: Tensor, v:
                    reduction: str = "mean", backend: str = "auto") -> Tensor:
     """The timestamp loss of a batch (arguments as :func:`timestamp_loss_torch`) on the chosen backend:
     ``"numba"`` (:func:`learned.ops.batched_timestamp_loss_op`, CPU kernel), ``"torch"``
-    (:func:`timestamp_loss_torch`), or ``"auto"``: numba for CPU tensors, torch on GPU."""
+    (:func:`timestamp_loss_torch`), or ``"auto"``: numba for CPU tensors, torch on GPU.
+
+    Gradients: both backends give ``u`` and ``v`` the same one; only the torch backend also differentiates
+    ``x``, ``y`` and ``tau`` (the numba op treats them as data and gives them none), so with ``"auto"`` event
+    coordinates that require grad get a gradient on a GPU and none on the CPU. The training losses never
+    make them require grad."""
     if not isinstance(u, Tensor):
         raise TypeError(f"u must be a torch.Tensor, got {type(u).__name__}")
     if pick_backend(backend, u.device) == "numba":
