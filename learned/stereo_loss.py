@@ -34,7 +34,7 @@ from torch.nn import functional as F
 
 from cmax.census import MAX_WINDOW
 
-from ._checks import is_count
+from ._checks import is_count, is_number
 from .ops import _as_offsets
 
 __all__ = [
@@ -127,8 +127,8 @@ def census_transform_torch(img: Tensor, window: int = 7) -> Tensor:
 
 def soft_census_transform_torch(img: Tensor, window: int = 7, beta: float = 0.1) -> Tensor:
     """Soft census (N, w*w - 1, H, W) = d / sqrt(d^2 + beta^2) (as :func:`cmax.census.soft_census_transform`)."""
-    if not beta > 0:
-        raise ValueError(f"beta must be > 0, got {beta}")
+    if not (is_number(beta) and beta > 0):  # (True was taken as 1; inf gave a census of zeros, a constant loss)
+        raise ValueError(f"beta must be a finite number > 0, got {beta!r}")
     d = _census_differences(img, window)
     return d / torch.sqrt(d * d + float(beta) ** 2)
 
@@ -180,6 +180,8 @@ def stereo_census_loss(census_left: Tensor, census_right: Tensor, disp_left: Ten
     if census_left.shape != census_right.shape:
         raise ValueError(f"census images of different shapes {tuple(census_left.shape)}, "
                          f"{tuple(census_right.shape)}")
+    if not (is_number(eps) and eps > 0):  # (0 gave a NaN gradient where the two census values agree, NaN a NaN loss)
+        raise ValueError(f"stereo census loss: eps must be a finite number > 0, got {eps!r}")
     e2 = float(eps) ** 2
     right_on_left, vl = warp_by_disparity(census_right, disp_left, -1.0, -_as_offset(cx_offset_px))
     left_on_right, vr = warp_by_disparity(census_left, disp_right, 1.0, _as_offset(cx_offset_px))

@@ -181,3 +181,21 @@ def test_gradcheck_each_term():
     assert torch.autograd.gradcheck(lambda c: charbonnier_smoothness_torch(c, 1e-2, True), (dl,))
     img = _t(rng.normal(size=(1, 1, h, w))).requires_grad_()
     assert torch.autograd.gradcheck(lambda a: soft_census_transform_torch(a, 3, 0.5), (img,))
+
+
+def test_soft_census_beta_and_charbonnier_eps_must_be_finite_positive_numbers():
+    """beta = True was taken as 1 and inf gave a census of zeros (the stereo term a constant, silently); eps = 0
+    gave a NaN gradient wherever the two census values agree (two empty regions), NaN a NaN loss."""
+    img = torch.zeros(1, 1, 6, 6)
+    for bad in (True, float("inf"), float("nan"), 0.0, -0.1):
+        with pytest.raises(ValueError, match=f"beta must be a finite number > 0, got {bad!r}"):
+            soft_census_transform_torch(img, 3, bad)
+    c = soft_census_transform_torch(img, 3, np.float64(0.1))
+    d = torch.ones(1, 1, 6, 6)
+    for bad in (0.0, float("nan"), float("inf"), True, -1e-3):
+        with pytest.raises(ValueError, match=f"eps must be a finite number > 0, got {bad!r}"):
+            stereo_census_loss(c, c, d, d, bad)
+    disp = torch.ones(1, 1, 6, 6, dtype=torch.float64, requires_grad=True)
+    cd = c.double()
+    stereo_census_loss(cd, cd, disp, disp, 1e-3).sum().backward()
+    assert bool(torch.isfinite(disp.grad).all())
