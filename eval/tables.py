@@ -170,11 +170,18 @@ def _cell(value, digits: int, where: str) -> str:
 
 
 _LATEX = {"\\": r"\textbackslash{}", "_": r"\_", "%": r"\%", "&": r"\&", "#": r"\#", "$": r"\$",
-          "{": r"\{", "}": r"\}"}
+          "{": r"\{", "}": r"\}", "~": r"\textasciitilde{}", "^": r"\textasciicircum{}", "\n": " ", "\r": " "}
 
 
 def _latex_escape(text: str) -> str:
+    """``text`` as LaTeX prints it (a ``~`` was a space and a ``^`` an error outside math mode)."""
     return "".join(_LATEX.get(c, c) for c in text)
+
+
+def _markdown_cell(text: str) -> str:
+    """``text`` as one cell of a Markdown table row: a ``|`` in a method's or sequence's name ended the cell there
+    (the row then had a cell too many) and a line break ended the row."""
+    return " ".join(text.replace("\\", "\\\\").replace("|", "\\|").split())
 
 
 def _label(method: str, published: bool) -> str:
@@ -194,11 +201,11 @@ def _render(groups: list[tuple[str, int]], subs: list[str], blocks: list[tuple[s
             for s in subs[col:col + span]:
                 cols.append(f"{label} {s}".strip())
             col += span
-        lines = ["| " + " | ".join(head + cols) + " |", "|" + "---|" * (len(head) + len(cols))]
+        lines = ["| " + " | ".join(map(_markdown_cell, head + cols)) + " |", "|" + "---|" * (len(head) + len(cols))]
         for title, rows in blocks:
             for row in rows:
                 lead = [title] if titled else []
-                lines.append("| " + " | ".join(lead + row) + " |")
+                lines.append("| " + " | ".join(map(_markdown_cell, lead + row)) + " |")
         text = "\n".join(lines)
         return (text + f"\n\n{caption}" if caption else text) + "\n"
     if fmt == "latex":
@@ -223,8 +230,8 @@ def _render(groups: list[tuple[str, int]], subs: list[str], blocks: list[tuple[s
             for row in rows:
                 lines.append(" & ".join([_latex_escape(row[0])] + row[1:]) + r" \\")
         lines += [r"\bottomrule", r"\end{tabular}"]
-        if caption:
-            lines.append("% " + caption)
+        if caption:  # (a comment: a line break in a name would end it)
+            lines.append("% " + " ".join(caption.split()))
         return "\n".join(lines) + "\n"
     raise TableError(f"unknown table format {fmt!r}; use 'markdown' or 'latex'")
 

@@ -343,3 +343,23 @@ def test_depth_cells_over_part_of_the_windows_are_stated(tmp_path):
     # a figure the file does not hold ("-") has no count to state
     assert "part of the windows" not in depth_table([DepthRow("m", {}, coverage=same.coverage)])
     assert "part of the windows" not in depth_table(res.depth[1:2] + res.depth[3:])
+
+
+def _markdown_cells(line: str) -> list[str]:
+    """A Markdown (GFM) table row's cells, as a renderer splits them: at each ``|`` not escaped by a backslash."""
+    import re
+    cells = re.split(r"(?<!\\)\|", line.strip())[1:-1]
+    return [re.sub(r"\\(.)", r"\1", c.strip()) for c in cells]
+
+
+def test_names_with_table_syntax_are_escaped():
+    """A ``|`` in a method's name split its Markdown cell in two (every later figure sat one column to the right), a
+    line break ended the row; in LaTeX a ``~`` printed as a space and a ``^`` stopped the document."""
+    row = FlowRow("ours|v2\nrun~1^b", {("indoor_flying1", 1): (0.5, 1.0)})
+    lines = flow_table([row], "markdown", sequences=["indoor_flying1"]).splitlines()
+    header, body = _markdown_cells(lines[0]), _markdown_cells(lines[2])
+    assert len(body) == len(header) == 4
+    assert body == ["dt = 1 frame", "ours|v2 run~1^b", "0.50", "1.0"]
+    text = flow_table([row], "latex", sequences=["indoor_flying1"])
+    assert r"ours|v2 run\textasciitilde{}1\textasciicircum{}b & 0.50 & 1.0 \\" in text
+    assert all(line.startswith(("\\", "%", " &", "ours", "Method")) for line in text.splitlines())
