@@ -273,8 +273,9 @@ def flow_table(rows: Iterable[FlowRow], fmt: str = "markdown", include_published
     if protocols:
         caption += " Protocol: " + ", ".join(protocols) + "."
     if include_published:
-        caption += (" Published rows: numbers as reported in the papers (Zhu et al. 2019), under their own "
-                    "evaluation (EV-FlowNet's: the central 256 x 256 crop), not necessarily this table's protocol.")
+        caption += (" Published rows: as reported in Zhu et al. 2019 (CVPR), the optical flow table (EV-FlowNet's "
+                    "row as given there), under their own evaluation (EV-FlowNet's: the central 256 x 256 crop), not "
+                    "necessarily this table's protocol.")
     caption += _coverage_note(partial)
     return _render([(s, 2) for s in sequences], ["AEE", "% Outlier"] * len(sequences), blocks, fmt, caption)
 
@@ -282,8 +283,9 @@ def flow_table(rows: Iterable[FlowRow], fmt: str = "markdown", include_published
 def egomotion_table(rows: Iterable[EgomotionRow], fmt: str = "markdown", include_published: bool = False, *,
                     sequences: Sequence[str] = EGOMOTION_SEQUENCES) -> str:
     """ARPE (deg) and ARRE (rad) per sequence, a row per method; ARRE norms are stated in the caption."""
-    rows = list(rows) + (list(PUBLISHED_EGOMOTION) if flag("include_published", include_published, TableError)
-                         else [])
+    published = [r for r in (PUBLISHED_EGOMOTION if flag("include_published", include_published, TableError) else ())
+                 if any(seq in r.results for seq in sequences)]  # (a row of "-" said nothing: as the flow table's)
+    rows = list(rows) + published
     body = []
     partial: list[str] = []
     for r in rows:
@@ -300,6 +302,10 @@ def egomotion_table(rows: Iterable[EgomotionRow], fmt: str = "markdown", include
     if norms:
         caption += (" ARRE norm (angle = rotation angle, frobenius = sqrt(2) x angle): "
                     + "; ".join(norms) + ".")
+    if published:
+        caption += (" Published rows: as reported in Zhu et al. 2019 (CVPR), the egomotion table (outdoor_day1; "
+                    "SFMLearner as trained and evaluated there), under their own evaluation; the ARRE norm there "
+                    "is ||logm(R_pred^T R_gt)||_2, not stated further.")
     caption += _coverage_note(partial)
     return _render([(s, 2) for s in sequences], ["ARPE (deg)", "ARRE (rad)"] * len(sequences),
                    [(None, body)], fmt, caption)
@@ -311,7 +317,9 @@ def depth_table(rows: Iterable[DepthRow], fmt: str = "markdown", include_publish
     """Mean depth error (m) at each threshold per sequence, a row per method; the caption names the frames a
     non-finite prediction left out and, as the flow's and egomotion's, the cells over fewer windows than were
     evaluated (:attr:`DepthRow.coverage`)."""
-    rows = list(rows) + (list(PUBLISHED_DEPTH) if flag("include_published", include_published, TableError) else [])
+    published = [r for r in (PUBLISHED_DEPTH if flag("include_published", include_published, TableError) else ())
+                 if any(seq in r.results for seq in sequences)]  # (a row of "-" said nothing: as the flow table's)
+    rows = list(rows) + published
     body, partial, gaps = [], [], []
     for r in rows:
         cells = [_label(r.method, r.published)]
@@ -332,6 +340,9 @@ def depth_table(rows: Iterable[DepthRow], fmt: str = "markdown", include_publish
                                                               for (n, total), cs in short.items()))
         body.append(cells)
     caption = "Average depth error in metres over pixels with events and GT below the threshold."
+    if published:
+        caption += (" Published rows: as reported in Zhu et al. 2019 (CVPR), the depth table, under their own "
+                    "evaluation.")
     if partial:
         caption += (" Frames left out of a cell because the prediction is not finite (NaN or -inf; an infinite "
                     "depth is scored at the 30 m cap since 2026-12-15, left out before) on "

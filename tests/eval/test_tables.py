@@ -363,3 +363,20 @@ def test_names_with_table_syntax_are_escaped():
     text = flow_table([row], "latex", sequences=["indoor_flying1"])
     assert r"ours|v2 run\textasciitilde{}1\textasciicircum{}b & 0.50 & 1.0 \\" in text
     assert all(line.startswith(("\\", "%", " &", "ours", "Method")) for line in text.splitlines())
+
+
+def test_published_egomotion_and_depth_rows_are_cited_and_left_out_where_they_have_no_figure():
+    """The published egomotion and depth rows were added to any columns (a row of "-" on a simulated sequence) and
+    their captions did not say where the numbers are from."""
+    ego = [EgomotionRow("ours", {"sim_a": (8.0, 0.009)}, arre_norm="angle")]
+    text = egomotion_table(ego, include_published=True, sequences=["sim_a"])
+    assert "(published)" not in text and "Published rows" not in text
+    text = egomotion_table(ego, include_published=True)
+    assert "| SFMLearner (published) | 16.27 | 0.00939 |" in text
+    assert "Published rows: as reported in Zhu et al. 2019 (CVPR), the egomotion table" in text
+    deep = [DepthRow("ours", {"sim_a": {10: 2.5, 20: 3.5, 30: 4.25}})]
+    text = depth_table(deep, include_published=True, sequences=["sim_a"])
+    assert text.count("|\n") == 3 and "(published)" not in text
+    text = depth_table(deep, include_published=True)
+    assert "Published rows: as reported in Zhu et al. 2019 (CVPR), the depth table" in text
+    assert "Zhu et al. 2019 (CVPR), the optical flow table" in flow_table([ours()], include_published=True)
