@@ -88,13 +88,15 @@ class FlowRow:
 @dataclass
 class EgomotionRow:
     """``results[sequence] = (arpe_deg, arre_rad)``; ``arre_norm`` states the ARRE norm (None: not stated);
-    ``coverage[sequence] = (windows scored, windows evaluated)`` where the metrics file says."""
+    ``coverage[sequence] = (windows scored, windows evaluated)`` where the metrics file says; ``dt[sequence]`` the
+    frames its windows span (where the metrics file says)."""
 
     method: str
     results: dict = field(default_factory=dict)
     published: bool = False
     arre_norm: str | None = None
     coverage: dict = field(default_factory=dict)
+    dt: dict = field(default_factory=dict)
 
 
 #: what :func:`_coverage_note` says is left out of a cell, by default (the flow and egomotion cells)
@@ -112,13 +114,14 @@ def _coverage_note(partial: list[str], left_out: str = _LEFT_OUT) -> str:
 @dataclass
 class DepthRow:
     """``results[sequence] = {threshold_m: mean_error_m}``; ``coverage[sequence] = {threshold_m: (windows scored,
-    windows evaluated)}`` where the metrics file says."""
+    windows evaluated)}`` where the metrics file says; ``dt[sequence]`` the frames its windows span (where it says)."""
 
     method: str
     results: dict = field(default_factory=dict)
     published: bool = False
     skipped: dict = field(default_factory=dict)  # {sequence: {threshold: frames left out (non-finite prediction)}}
     coverage: dict = field(default_factory=dict)
+    dt: dict = field(default_factory=dict)
 
 
 _FLOW_PUB = {
@@ -182,6 +185,35 @@ def _markdown_cell(text: str) -> str:
     """``text`` as one cell of a Markdown table row: a ``|`` in a method's or sequence's name ended the cell there
     (the row then had a cell too many) and a line break ended the row."""
     return " ".join(text.replace("\\", "\\\\").replace("|", "\\|").split())
+
+
+def _frames(dt) -> str:
+    return f"dt = {dt} frame" + ("s" if dt != 1 else "")
+
+
+def _dt_note(rows, sequences) -> str:
+    """The caption's sentence on the windows (dt) of an egomotion or depth table's cells, which (unlike the flow
+    table's) have no block per dt: one dt for all, else each cell's (a table of dt = 1 and dt = 4 windows side by
+    side said neither)."""
+    cells: dict[str, list[str]] = {}
+    unknown = []
+    for r in rows:
+        if r.published:
+            continue
+        for seq in sequences:
+            if seq in r.results:
+                if seq in r.dt:
+                    cells.setdefault(_frames(r.dt[seq]), []).append(f"{r.method}, {seq}")
+                else:
+                    unknown.append(f"{r.method}, {seq}")
+    if not cells:
+        return ""
+    if len(cells) == 1 and not unknown:
+        return f" Windows of {next(iter(cells))}."
+    parts = [f"{said}: {'; '.join(where)}" for said, where in sorted(cells.items())]
+    if unknown:
+        parts.append("not stated: " + "; ".join(unknown))
+    return " Windows of different lengths: " + " | ".join(parts) + "."
 
 
 def _label(method: str, published: bool) -> str:
@@ -266,7 +298,7 @@ def flow_table(rows: Iterable[FlowRow], fmt: str = "markdown", include_published
                 if aee is not None and n < total:
                     partial.append(f"{r.method}, {seq}, dt = {dt}: {n} / {total}")
             body.append(cells)
-        blocks.append((f"dt = {dt} frame" + ("s" if dt != 1 else ""), body))
+        blocks.append((_frames(dt), body))
     caption = ("AEE in pixels; % outlier per the protocol (standard: the full frame, minus the car hood "
                "outdoors, share of pixels with EE > 3 px; evflownet: EV-FlowNet's central 256 x 256 crop, "
                "1 - share with EE < 3 px).")
@@ -298,7 +330,7 @@ def egomotion_table(rows: Iterable[EgomotionRow], fmt: str = "markdown", include
                 partial.append(f"{r.method}, {seq}: {n} / {total}")
         body.append(cells)
     norms = sorted({f"{r.method}: {r.arre_norm}" for r in rows if r.arre_norm})
-    caption = "ARPE in degrees, ARRE in radians."
+    caption = "ARPE in degrees, ARRE in radians." + _dt_note(rows, sequences)
     if norms:
         caption += (" ARRE norm (angle = rotation angle, frobenius = sqrt(2) x angle): "
                     + "; ".join(norms) + ".")
@@ -339,7 +371,8 @@ def depth_table(rows: Iterable[DepthRow], fmt: str = "markdown", include_publish
                 gaps.append(f"{r.method}, {seq}: " + ", ".join(f"{n} / {total} at {', '.join(cs)} m"
                                                               for (n, total), cs in short.items()))
         body.append(cells)
-    caption = "Average depth error in metres over pixels with events and GT below the threshold."
+    caption = ("Average depth error in metres over pixels with events and GT below the threshold."
+               + _dt_note(rows, sequences))
     if published:
         caption += (" Published rows: as reported in Zhu et al. 2019 (CVPR), the depth table, under their own "
                     "evaluation.")
@@ -504,6 +537,8 @@ def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Resu
                                      "egomotion/arre_norm, or give the evaluations different method names "
                                      "(`cmax evaluate --method NAME`)")
                 name = "rotation" if rotation_only else "egomotion"
+                if data.get("dt") is not None:
+                    row_e.dt[seq] = _number(data["dt"], "dt", integer=True)
                 row_e.results[seq] = (None if rotation_only else _real(e["arpe_deg"], f"{path}: {name}/arpe_deg"),
                                       _real(e["arre_rad"], f"{path}: {name}/arre_rad"))
                 total = _windows_evaluated(data)
@@ -518,6 +553,8 @@ def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Resu
                     raise TableError(f"{path}: depth of {method} / {seq} already given by {seen[key]}{_RENAME}")
                 seen[key] = path
                 row_d = depth.setdefault(method, DepthRow(method))
+                if data.get("dt") is not None:
+                    row_d.dt[seq] = _number(data["dt"], "dt", integer=True)
                 # (null: no frame scored at that threshold, as cmax evaluate writes a NaN; shown as "-")
                 row_d.results[seq] = {int(float(c)): float("nan") if v is None else _real(v, f"{path}: depth/{c}")
                                       for c, v in data["depth"].items()}

@@ -336,7 +336,8 @@ def test_depth_cells_over_part_of_the_windows_are_stated(tmp_path):
             "without events, one without an event pixel of GT depth below the threshold, or one whose prediction "
             "is not finite there, is left out; scored / evaluated): gappy, outdoor_day1: 12 / 16 at 10 m, "
             "10 / 16 at 20 m, 0 / 16 at 30 m; sectioned, outdoor_day1: 12 / 16 at 30 m.") in text
-    assert "full, outdoor" not in text and "old, outdoor" not in text
+    note = text[text.index("Cells over part"):]
+    assert "full, outdoor" not in note and "old, outdoor" not in note
     same = DepthRow("m", {"outdoor_day1": {10: 1.0, 20: 1.0, 30: 1.0}},
                     coverage={"outdoor_day1": {10: (9, 16), 20: (9, 16), 30: (9, 16)}})
     assert "m, outdoor_day1: 9 / 16 at 10, 20, 30 m." in depth_table([same])
@@ -380,3 +381,18 @@ def test_published_egomotion_and_depth_rows_are_cited_and_left_out_where_they_ha
     text = depth_table(deep, include_published=True)
     assert "Published rows: as reported in Zhu et al. 2019 (CVPR), the depth table" in text
     assert "Zhu et al. 2019 (CVPR), the optical flow table" in flow_table([ours()], include_published=True)
+
+
+def test_egomotion_and_depth_tables_state_the_windows_dt(tmp_path):
+    """The flow table has a block per dt; the egomotion and depth tables said nothing of their windows' length, so
+    a dt = 1 result and a dt = 4 one sat side by side as if comparable."""
+    ego = dict(egomotion={"arpe_deg": 9.0, "arre_rad": 0.01, "arre_norm": "angle"}, depth={"10": 2.0, "20": 3.0,
+               "30": 4.0})
+    write(tmp_path / "a", **flow_entry("sim_a", 4, 0.6, 0.1, method="stereo"), **ego)
+    text = results_tables(load_results([tmp_path / "a"]), sequences=["sim_a"])
+    ego_caption = next(line for line in text.splitlines() if line.startswith("ARPE in degrees"))
+    depth_caption = next(line for line in text.splitlines() if line.startswith("Average depth error"))
+    assert "Windows of dt = 4 frames." in ego_caption and "Windows of dt = 4 frames." in depth_caption
+    write(tmp_path / "b", **flow_entry("sim_a", 1, 0.3, 0.1, method="net"), **ego)
+    text = results_tables(load_results([tmp_path / "a", tmp_path / "b"]), sequences=["sim_a"])
+    assert text.count("Windows of different lengths: dt = 1 frame: net, sim_a | dt = 4 frames: stereo, sim_a.") == 2
