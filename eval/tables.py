@@ -83,6 +83,7 @@ class FlowRow:
     published: bool = False
     protocol: str | None = None
     coverage: dict = field(default_factory=dict)
+    section: dict = field(default_factory=dict)  # {sequence: the part of it scored (_section_label)}
 
 
 @dataclass
@@ -96,6 +97,7 @@ class EgomotionRow:
     published: bool = False
     arre_norm: str | None = None
     coverage: dict = field(default_factory=dict)
+    section: dict = field(default_factory=dict)  # {sequence: the part of it scored (_section_label)}
     dt: dict = field(default_factory=dict)
 
 
@@ -121,6 +123,7 @@ class DepthRow:
     published: bool = False
     skipped: dict = field(default_factory=dict)  # {sequence: {threshold: frames left out (non-finite prediction)}}
     coverage: dict = field(default_factory=dict)
+    section: dict = field(default_factory=dict)  # {sequence: the part of it scored (_section_label)}
     dt: dict = field(default_factory=dict)
 
 
@@ -216,6 +219,40 @@ def _dt_note(rows, sequences) -> str:
     return " Windows of different lengths: " + " | ".join(parts) + "."
 
 
+def _section_label(section) -> str:
+    """What a metrics file's ``section`` says was scored of its sequence: ``None`` every window (a sequence without
+    an evaluated section, or ``cmax evaluate --all-windows``), else the evaluated section
+    (:data:`eval.protocols.EVALUATED_SECTIONS`)."""
+    if section is None:
+        return "every window"
+    if not isinstance(section, dict):
+        raise TypeError(f"section must be an object or null, not {type(section).__name__}")
+    kind, start, stop = section.get("kind"), section.get("start"), section.get("stop")
+    if kind == "gt_frames":
+        return f"the evaluated section, GT frames {start:g}:{'' if stop is None else f'{stop:g}'}"
+    if kind == "seconds_after_first_event":
+        return f"the evaluated section, {start:g}-{stop:g} s after the first event"
+    lo, hi = section.get("t_start_s"), section.get("t_end_s")
+    return "the evaluated section" + (f", {lo:.2f}-{hi:.2f} s" if lo is not None and hi is not None else "")
+
+
+def _section_note(rows, sequences, keys) -> str:
+    """The caption's sentence on the part of each sequence its cells score (every window, or the evaluated
+    section): one phrase per sequence where all its cells agree, else each method's. ``keys(row, seq)``: the
+    row's result keys of that column."""
+    said = []
+    for seq in sequences:
+        by_label: dict[str, list[str]] = {}
+        for r in rows:
+            if not r.published and any(k in r.results for k in keys(r, seq)) and seq in r.section:
+                by_label.setdefault(r.section[seq], []).append(r.method)
+        if len(by_label) == 1:
+            said.append(f"{seq}: {next(iter(by_label))}")
+        elif by_label:
+            said.append(f"{seq}: " + "; ".join(f"{label} ({', '.join(m)})" for label, m in by_label.items()))
+    return " Scored: " + " | ".join(said) + "." if said else ""
+
+
 def _label(method: str, published: bool) -> str:
     return f"{method} (published)" if flag(f"{method}: published", published, TableError) else method
 
@@ -308,6 +345,7 @@ def flow_table(rows: Iterable[FlowRow], fmt: str = "markdown", include_published
         caption += (" Published rows: as reported in Zhu et al. 2019 (CVPR), the optical flow table (EV-FlowNet's "
                     "row as given there), under their own evaluation (EV-FlowNet's: the central 256 x 256 crop), not "
                     "necessarily this table's protocol.")
+    caption += _section_note(rows, sequences, lambda r, seq: [(seq, int(dt)) for dt in dts])
     caption += _coverage_note(partial)
     return _render([(s, 2) for s in sequences], ["AEE", "% Outlier"] * len(sequences), blocks, fmt, caption)
 
@@ -338,6 +376,7 @@ def egomotion_table(rows: Iterable[EgomotionRow], fmt: str = "markdown", include
         caption += (" Published rows: as reported in Zhu et al. 2019 (CVPR), the egomotion table (outdoor_day1; "
                     "SFMLearner as trained and evaluated there), under their own evaluation; the ARRE norm there "
                     "is ||logm(R_pred^T R_gt)||_2, not stated further.")
+    caption += _section_note(rows, sequences, lambda r, seq: [seq])
     caption += _coverage_note(partial)
     return _render([(s, 2) for s in sequences], ["ARPE (deg)", "ARRE (rad)"] * len(sequences),
                    [(None, body)], fmt, caption)
@@ -380,6 +419,7 @@ def depth_table(rows: Iterable[DepthRow], fmt: str = "markdown", include_publish
         caption += (" Frames left out of a cell because the prediction is not finite (NaN or -inf; an infinite "
                     "depth is scored at the 30 m cap since 2026-12-15, left out before) on "
                     "a pixel it scores: " + "; ".join(partial) + ".")
+    caption += _section_note(rows, sequences, lambda r, seq: [seq])
     caption += _coverage_note(gaps, "a flagged window, one without a GT depth frame near its start or without "
                                     "events, one without an event pixel of GT depth below the threshold, or one "
                                     "whose prediction is not finite there, is left out; scored / evaluated")
@@ -481,6 +521,7 @@ def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Resu
     seen: dict[tuple, Path] = {}
     protocols: dict[str, Path] = {}
     norm_from: dict[str, Path] = {}  # (the file each egomotion row's ARRE norm was first read from)
+    section_from: dict[str, dict[str, Path]] = {}  # {sequence: {part scored: the first file that scored it}}
     for path in files:
         try:
             data = json.loads(path.read_text())
@@ -494,6 +535,8 @@ def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Resu
             if "sequence" not in data:
                 raise TableError(f"{path}: missing key 'sequence'")
             seq = str(data["sequence"])
+            section = _section_label(data.get("section"))
+            section_from.setdefault(seq, {}).setdefault(section, path)
             if "sequence_metrics" in data:
                 if "dt" not in data:
                     raise TableError(f"{path}: missing key 'dt'")
@@ -510,6 +553,7 @@ def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Resu
                 if proto:
                     protocols.setdefault(proto, path)
                 row = flow.setdefault(method, FlowRow(method, protocol=proto))
+                row.section[seq] = section
                 if row.protocol != proto and not allow_mixed_protocols:
                     raise TableError(f"{path}: method {method} mixes protocols {row.protocol!r} and {proto!r}")
                 row.results[(seq, dt)] = (_real(m["aee"], f"{path}: sequence_metrics/aee"),
@@ -526,6 +570,7 @@ def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Resu
                 seen[key] = path
                 norm = e.get("arre_norm")
                 row_e = ego.setdefault(method, EgomotionRow(method, arre_norm=norm))
+                row_e.section[seq] = section
                 # a row's ARRE cells share the one norm its caption states (that of the first file read was
                 # stated for all: a later file's frobenius ARRE, sqrt(2) x the angle, was labelled an angle)
                 first = norm_from.setdefault(method, path)
@@ -553,6 +598,7 @@ def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Resu
                     raise TableError(f"{path}: depth of {method} / {seq} already given by {seen[key]}{_RENAME}")
                 seen[key] = path
                 row_d = depth.setdefault(method, DepthRow(method))
+                row_d.section[seq] = section
                 if data.get("dt") is not None:
                     row_d.dt[seq] = _number(data["dt"], "dt", integer=True)
                 # (null: no frame scored at that threshold, as cmax evaluate writes a NaN; shown as "-")
@@ -576,6 +622,14 @@ def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Resu
         where = ", ".join(f"{p} ({f})" for p, f in protocols.items())
         raise TableError(f"flow results use different protocols: {where}; evaluate with one protocol "
                          "or pass allow_mixed_protocols (`cmax tables --allow-mixed-protocols`)")
+    mixed = {seq: parts for seq, parts in section_from.items() if len(parts) > 1}
+    if mixed and not allow_mixed_protocols:
+        seq, parts = next(iter(mixed.items()))
+        where = " and ".join(f"{label} in {f}" for label, f in parts.items())
+        raise TableError(f"{seq} is scored over {where}: a table's cells of one sequence score the same windows; "
+                         "evaluate them alike (cmax evaluate with or without --all-windows) or pass "
+                         "allow_mixed_protocols (`cmax tables --allow-mixed-protocols`; the caption then says "
+                         "which method scored which)")
     return Results(list(flow.values()), list(ego.values()), list(depth.values()))
 
 

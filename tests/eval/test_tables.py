@@ -329,7 +329,7 @@ def test_depth_cells_over_part_of_the_windows_are_stated(tmp_path):
     old = json.loads((tmp_path / "d" / "metrics.json").read_text())
     del old["depth_details"]["per_threshold"]
     (tmp_path / "d" / "metrics.json").write_text(json.dumps(old))
-    res = load_results([tmp_path])
+    res = load_results([tmp_path], allow_mixed_protocols=True)  # (c scores a section, the others every window)
     assert res.depth[0].coverage == {"outdoor_day1": {10: (12, 16), 20: (10, 16), 30: (0, 16)}}
     text = depth_table(res.depth)
     assert ("Cells over part of the windows (a flagged window, one without a GT depth frame near its start or "
@@ -396,3 +396,25 @@ def test_egomotion_and_depth_tables_state_the_windows_dt(tmp_path):
     write(tmp_path / "b", **flow_entry("sim_a", 1, 0.3, 0.1, method="net"), **ego)
     text = results_tables(load_results([tmp_path / "a", tmp_path / "b"]), sequences=["sim_a"])
     assert text.count("Windows of different lengths: dt = 1 frame: net, sim_a | dt = 4 frames: stereo, sim_a.") == 2
+
+
+def test_the_part_of_each_sequence_scored_is_stated_and_a_mix_is_refused(tmp_path):
+    """No table said whether its cells score every window or the sequence's evaluated section (cmax evaluate
+    --all-windows, or not), and a cell of each kind sat in one column unremarked."""
+    section = {"kind": "seconds_after_first_event", "start": 222.4, "stop": 240.4, "t_start_s": 1.0, "t_end_s": 2.0}
+    write(tmp_path / "a", **flow_entry("outdoor_day1", 1, 0.6, 0.1, method="cmax"), section=section,
+          egomotion={"arpe_deg": 9.0, "arre_rad": 0.01, "arre_norm": "angle"})
+    write(tmp_path / "b", **flow_entry("sim_a", 1, 0.3, 0.1, method="cmax"), section=None)
+    text = results_tables(load_results([tmp_path / "a", tmp_path / "b"]), sequences=["outdoor_day1", "sim_a"])
+    flow_caption = next(line for line in text.splitlines() if line.startswith("AEE in pixels"))
+    assert ("Scored: outdoor_day1: the evaluated section, 222.4-240.4 s after the first event | sim_a: every "
+            "window.") in flow_caption
+    ego_caption = next(line for line in text.splitlines() if line.startswith("ARPE in degrees"))
+    assert "Scored: outdoor_day1: the evaluated section, 222.4-240.4 s after the first event." in ego_caption
+    write(tmp_path / "c", **flow_entry("outdoor_day1", 1, 0.4, 0.1, method="all"), section=None)
+    with pytest.raises(TableError, match=r"outdoor_day1 is scored over the evaluated section, 222.4-240.4 s after "
+                                         r"the first event in .*a.metrics.json and every window in .*c.metrics"):
+        load_results([tmp_path / "a", tmp_path / "c"])
+    text = flow_table(load_results([tmp_path / "a", tmp_path / "c"], allow_mixed_protocols=True).flow)
+    assert ("Scored: outdoor_day1: the evaluated section, 222.4-240.4 s after the first event (cmax); "
+            "every window (all).") in text
