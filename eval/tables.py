@@ -84,6 +84,7 @@ class FlowRow:
     protocol: str | None = None
     coverage: dict = field(default_factory=dict)
     section: dict = field(default_factory=dict)  # {sequence: the part of it scored (_section_label)}
+    windows: dict = field(default_factory=dict)  # {cell key: the windows its figures average (_windows_note)}
 
 
 @dataclass
@@ -98,6 +99,7 @@ class EgomotionRow:
     arre_norm: str | None = None
     coverage: dict = field(default_factory=dict)
     section: dict = field(default_factory=dict)  # {sequence: the part of it scored (_section_label)}
+    windows: dict = field(default_factory=dict)  # {cell key: the windows its figures average (_windows_note)}
     dt: dict = field(default_factory=dict)
 
 
@@ -124,6 +126,7 @@ class DepthRow:
     skipped: dict = field(default_factory=dict)  # {sequence: {threshold: frames left out (non-finite prediction)}}
     coverage: dict = field(default_factory=dict)
     section: dict = field(default_factory=dict)  # {sequence: the part of it scored (_section_label)}
+    windows: dict = field(default_factory=dict)  # {cell key: the windows its figures average (_windows_note)}
     dt: dict = field(default_factory=dict)
 
 
@@ -253,6 +256,24 @@ def _section_note(rows, sequences, keys) -> str:
     return " Scored: " + " | ".join(said) + "." if said else ""
 
 
+def _windows_note(columns: list[tuple[str, dict[str, str]]]) -> str:
+    """The caption's sentence on the windows each cell averages: ``columns`` = ``[(column, {method: count}), ...]``
+    (a count as the caption says it; a method whose file does not say: "not stated"). A column's count is said
+    once where its cells agree, else with each method's."""
+    said = []
+    for column, counts in columns:
+        if not counts:
+            continue
+        by_count: dict[str, list[str]] = {}
+        for method, count in counts.items():
+            by_count.setdefault(count, []).append(method)
+        if len(by_count) == 1:
+            said.append(f"{column}: {next(iter(by_count))}")
+        else:
+            said.append(f"{column}: " + "; ".join(f"{c} ({', '.join(m)})" for c, m in by_count.items()))
+    return " Windows per cell: " + " | ".join(said) + "." if said else ""
+
+
 def _label(method: str, published: bool) -> str:
     return f"{method} (published)" if flag(f"{method}: published", published, TableError) else method
 
@@ -321,6 +342,7 @@ def flow_table(rows: Iterable[FlowRow], fmt: str = "markdown", include_published
     protocols = sorted({r.protocol for r in rows if r.protocol})
     blocks = []
     partial: list[str] = []
+    counts: dict[tuple, dict[str, str]] = {(seq, int(dt)): {} for dt in dts for seq in sequences}
     for dt in dts:
         body = []
         for r in rows:
@@ -329,6 +351,9 @@ def flow_table(rows: Iterable[FlowRow], fmt: str = "markdown", include_published
             cells = [_label(r.method, r.published)]
             for seq in sequences:
                 aee, out = r.results.get((seq, int(dt)), (None, None))
+                if not r.published and (seq, int(dt)) in r.results:
+                    n = r.windows.get((seq, int(dt)))
+                    counts[(seq, int(dt))][r.method] = "not stated" if n is None else str(n)
                 where = f"{r.method}, {seq}, dt = {dt}"
                 cells += [_cell(aee, aee_digits, f"{where}: AEE"), _cell(out, outlier_digits, f"{where}: % outlier")]
                 n, total = r.coverage.get((seq, int(dt)), (0, 0))
@@ -346,6 +371,7 @@ def flow_table(rows: Iterable[FlowRow], fmt: str = "markdown", include_published
                     "row as given there), under their own evaluation (EV-FlowNet's: the central 256 x 256 crop), not "
                     "necessarily this table's protocol.")
     caption += _section_note(rows, sequences, lambda r, seq: [(seq, int(dt)) for dt in dts])
+    caption += _windows_note([(f"{seq}, {_frames(dt)}", c) for (seq, dt), c in counts.items()])
     caption += _coverage_note(partial)
     return _render([(s, 2) for s in sequences], ["AEE", "% Outlier"] * len(sequences), blocks, fmt, caption)
 
@@ -358,10 +384,15 @@ def egomotion_table(rows: Iterable[EgomotionRow], fmt: str = "markdown", include
     rows = list(rows) + published
     body = []
     partial: list[str] = []
+    counts: dict[str, dict[str, str]] = {seq: {} for seq in sequences}
     for r in rows:
         cells = [_label(r.method, r.published)]
         for seq in sequences:
             arpe, arre = r.results.get(seq, (None, None))
+            if not r.published and seq in r.results:
+                n_arpe, n_arre = r.windows.get(seq, (None, None))
+                counts[seq][r.method] = ("not stated" if n_arre is None else str(n_arre) if n_arpe in (None, n_arre)
+                                         else f"{n_arpe} (ARPE), {n_arre} (ARRE)")
             cells += [_cell(arpe, 2, f"{r.method}, {seq}: ARPE"), _cell(arre, 5, f"{r.method}, {seq}: ARRE")]
             n, total = r.coverage.get(seq, (0, 0))
             if (arpe is not None or arre is not None) and n < total:
@@ -377,6 +408,7 @@ def egomotion_table(rows: Iterable[EgomotionRow], fmt: str = "markdown", include
                     "SFMLearner as trained and evaluated there), under their own evaluation; the ARRE norm there "
                     "is ||logm(R_pred^T R_gt)||_2, not stated further.")
     caption += _section_note(rows, sequences, lambda r, seq: [seq])
+    caption += _windows_note(list(counts.items()))
     caption += _coverage_note(partial)
     return _render([(s, 2) for s in sequences], ["ARPE (deg)", "ARRE (rad)"] * len(sequences),
                    [(None, body)], fmt, caption)
@@ -392,10 +424,16 @@ def depth_table(rows: Iterable[DepthRow], fmt: str = "markdown", include_publish
                  if any(seq in r.results for seq in sequences)]  # (a row of "-" said nothing: as the flow table's)
     rows = list(rows) + published
     body, partial, gaps = [], [], []
+    counts: dict[str, dict[str, str]] = {seq: {} for seq in sequences}
     for r in rows:
         cells = [_label(r.method, r.published)]
         for seq in sequences:
             by_thr = r.results.get(seq, {})
+            if not r.published and seq in r.results:
+                n = {c: r.windows.get(seq, {}).get(c) for c in thresholds}
+                counts[seq][r.method] = ("not stated" if None in n.values() else str(n[thresholds[0]])
+                                         if len(set(n.values())) == 1
+                                         else ", ".join(f"{k} at {c} m" for c, k in n.items()))
             cells += [_cell(by_thr.get(c), 2, f"{r.method}, {seq}: depth error at {c} m") for c in thresholds]
             left_out = {c: n for c, n in r.skipped.get(seq, {}).items() if n and c in thresholds}
             if left_out:
@@ -420,6 +458,7 @@ def depth_table(rows: Iterable[DepthRow], fmt: str = "markdown", include_publish
                     "depth is scored at the 30 m cap since 2026-12-15, left out before) on "
                     "a pixel it scores: " + "; ".join(partial) + ".")
     caption += _section_note(rows, sequences, lambda r, seq: [seq])
+    caption += _windows_note(list(counts.items()))
     caption += _coverage_note(gaps, "a flagged window, one without a GT depth frame near its start or without "
                                     "events, one without an event pixel of GT depth below the threshold, or one "
                                     "whose prediction is not finite there, is left out; scored / evaluated")
@@ -558,6 +597,8 @@ def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Resu
                     raise TableError(f"{path}: method {method} mixes protocols {row.protocol!r} and {proto!r}")
                 row.results[(seq, dt)] = (_real(m["aee"], f"{path}: sequence_metrics/aee"),
                                           _real(m["outlier_pct"], f"{path}: sequence_metrics/outlier_pct"))
+                if "n_windows" in m:
+                    row.windows[(seq, dt)] = int(m["n_windows"])
                 if "n_windows" in m and "n_windows_total" in m:
                     row.coverage[(seq, dt)] = (int(m["n_windows"]), _windows_evaluated(data))
             # a rotation-only result (no linear velocity) gives its row an ARRE and no ARPE
@@ -586,6 +627,9 @@ def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Resu
                     row_e.dt[seq] = _number(data["dt"], "dt", integer=True)
                 row_e.results[seq] = (None if rotation_only else _real(e["arpe_deg"], f"{path}: {name}/arpe_deg"),
                                       _real(e["arre_rad"], f"{path}: {name}/arre_rad"))
+                if "n_windows" in e:
+                    row_e.windows[seq] = (None if rotation_only else int(e.get("arpe_n_windows", e["n_windows"])),
+                                          int(e["n_windows"]))
                 total = _windows_evaluated(data)
                 if "n_windows" in e and total is not None:
                     # the ARPE of a cell may be over fewer windows than its ARRE (those with a translation)
@@ -610,6 +654,8 @@ def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Resu
                 # the windows each threshold's figure averages (cmax evaluate's per_threshold n_frames) of those
                 # evaluated, as the flow's and egomotion's cells (a file without the counts: no note)
                 per_thr = (data.get("depth_details") or {}).get("per_threshold") or {}
+                row_d.windows[seq] = {int(float(c)): int(v["n_frames"]) for c, v in per_thr.items()
+                                      if v.get("n_frames") is not None}
                 total = _windows_evaluated(data)
                 if total is not None:
                     row_d.coverage[seq] = {int(float(c)): (int(v["n_frames"]), total) for c, v in per_thr.items()

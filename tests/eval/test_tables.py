@@ -418,3 +418,30 @@ def test_the_part_of_each_sequence_scored_is_stated_and_a_mix_is_refused(tmp_pat
     text = flow_table(load_results([tmp_path / "a", tmp_path / "c"], allow_mixed_protocols=True).flow)
     assert ("Scored: outdoor_day1: the evaluated section, 222.4-240.4 s after the first event (cmax); "
             "every window (all).") in text
+
+
+def test_every_table_says_how_many_windows_each_cell_averages(tmp_path):
+    """Only a cell over fewer windows than were evaluated had its count said; a reader could not tell a cell over
+    3 windows from one over 300 (nor the ARPE's count from the ARRE's)."""
+    def entry(method, n, **extra):
+        return dict(flow_entry("sim_a", 4, 0.5, 1.0, method=method), **extra,
+                    sequence_metrics={"aee": 0.5, "outlier_pct": 1.0, "n_windows": n, "n_windows_total": n})
+
+    write(tmp_path / "a", **entry("stereo", 29, egomotion={"arpe_deg": 9.0, "arre_rad": 0.01, "arre_norm": "angle",
+                                                          "n_windows": 29, "arpe_n_windows": 27},
+                                  depth={"10": 2.0, "20": 3.0, "30": 4.0},
+                                  depth_details={"per_threshold": {"10": {"n_frames": 20}, "20": {"n_frames": 29},
+                                                                   "30": {"n_frames": 29}}}))
+    write(tmp_path / "b", **entry("patch", 29))
+    write(tmp_path / "c", **entry("net", 31))
+    del (m := json.loads((tmp_path / "c" / "metrics.json").read_text()))["sequence_metrics"]["n_windows"]
+    (tmp_path / "c" / "metrics.json").write_text(json.dumps(m))
+    text = results_tables(load_results([tmp_path]), sequences=["sim_a"])
+    captions = [line for line in text.splitlines() if line and not line.startswith("|")]
+    assert "Windows per cell: sim_a, dt = 4 frames: 29 (stereo, patch); not stated (net)." in captions[0]
+    assert "Windows per cell: sim_a: 27 (ARPE), 29 (ARRE)." in captions[1]
+    assert "Windows per cell: sim_a: 20 at 10 m, 29 at 20 m, 29 at 30 m." in captions[2]
+    write(tmp_path / "b", **entry("patch", 31))
+    (tmp_path / "c" / "metrics.json").unlink()
+    assert "Windows per cell: sim_a, dt = 4 frames: 29 (stereo); 31 (patch)." in flow_table(
+        load_results([tmp_path]).flow, sequences=["sim_a"], dts=[4])
