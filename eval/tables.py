@@ -85,6 +85,7 @@ class FlowRow:
     coverage: dict = field(default_factory=dict)
     section: dict = field(default_factory=dict)  # {sequence: the part of it scored (_section_label)}
     windows: dict = field(default_factory=dict)  # {cell key: the windows its figures average (_windows_note)}
+    not_scored: dict = field(default_factory=dict)  # {cell key: why an evaluation scored no window (its statuses)}
 
 
 @dataclass
@@ -100,6 +101,7 @@ class EgomotionRow:
     coverage: dict = field(default_factory=dict)
     section: dict = field(default_factory=dict)  # {sequence: the part of it scored (_section_label)}
     windows: dict = field(default_factory=dict)  # {cell key: the windows its figures average (_windows_note)}
+    not_scored: dict = field(default_factory=dict)  # {cell key: why an evaluation scored no window (its statuses)}
     dt: dict = field(default_factory=dict)
 
 
@@ -127,6 +129,7 @@ class DepthRow:
     coverage: dict = field(default_factory=dict)
     section: dict = field(default_factory=dict)  # {sequence: the part of it scored (_section_label)}
     windows: dict = field(default_factory=dict)  # {cell key: the windows its figures average (_windows_note)}
+    not_scored: dict = field(default_factory=dict)  # {cell key: why an evaluation scored no window (its statuses)}
     dt: dict = field(default_factory=dict)
 
 
@@ -256,6 +259,31 @@ def _section_note(rows, sequences, keys) -> str:
     return " Scored: " + " | ".join(said) + "." if said else ""
 
 
+class _Dashes:
+    """Why each "-" cell of a table is one: :meth:`note` words it for the caption (a "-" was said nowhere: a method
+    not evaluated on a sequence, an evaluation that scored no window, a rotation-only result's ARPE all looked
+    alike)."""
+
+    NOT_EVALUATED = "no evaluation of that method on that sequence among the files"
+
+    def __init__(self):
+        self.why: dict[str, list[str]] = {}
+
+    def add(self, text: str, why: str, where: str) -> str:
+        if text == "-":
+            self.why.setdefault(why, [])
+            if where not in self.why[why]:
+                self.why[why].append(where)
+        return text
+
+    def note(self) -> str:
+        if not self.why:
+            return ""
+        parts = [self.NOT_EVALUATED if why == self.NOT_EVALUATED else f"{why} ({'; '.join(where)})"
+                 for why, where in self.why.items()]
+        return " A '-' cell: " + "; ".join(parts) + "."
+
+
 def _windows_note(columns: list[tuple[str, dict[str, str]]]) -> str:
     """The caption's sentence on the windows each cell averages: ``columns`` = ``[(column, {method: count}), ...]``
     (a count as the caption says it; a method whose file does not say: "not stated"). A column's count is said
@@ -343,10 +371,11 @@ def flow_table(rows: Iterable[FlowRow], fmt: str = "markdown", include_published
     blocks = []
     partial: list[str] = []
     counts: dict[tuple, dict[str, str]] = {(seq, int(dt)): {} for dt in dts for seq in sequences}
+    dashes = _Dashes()
     for dt in dts:
         body = []
         for r in rows:
-            if not any((seq, int(dt)) in r.results for seq in sequences):
+            if not any((seq, int(dt)) in r.results or (seq, int(dt)) in r.not_scored for seq in sequences):
                 continue  # no figures for this dt: no row in its block
             cells = [_label(r.method, r.published)]
             for seq in sequences:
@@ -355,7 +384,10 @@ def flow_table(rows: Iterable[FlowRow], fmt: str = "markdown", include_published
                     n = r.windows.get((seq, int(dt)))
                     counts[(seq, int(dt))][r.method] = "not stated" if n is None else str(n)
                 where = f"{r.method}, {seq}, dt = {dt}"
-                cells += [_cell(aee, aee_digits, f"{where}: AEE"), _cell(out, outlier_digits, f"{where}: % outlier")]
+                why = (r.not_scored[(seq, int(dt))] if (seq, int(dt)) in r.not_scored else "no window scored"
+                       if (seq, int(dt)) in r.results else _Dashes.NOT_EVALUATED)
+                cells += [dashes.add(_cell(aee, aee_digits, f"{where}: AEE"), why, where),
+                          dashes.add(_cell(out, outlier_digits, f"{where}: % outlier"), why, where)]
                 n, total = r.coverage.get((seq, int(dt)), (0, 0))
                 if aee is not None and n < total:
                     partial.append(f"{r.method}, {seq}, dt = {dt}: {n} / {total}")
@@ -372,7 +404,7 @@ def flow_table(rows: Iterable[FlowRow], fmt: str = "markdown", include_published
                     "necessarily this table's protocol.")
     caption += _section_note(rows, sequences, lambda r, seq: [(seq, int(dt)) for dt in dts])
     caption += _windows_note([(f"{seq}, {_frames(dt)}", c) for (seq, dt), c in counts.items()])
-    caption += _coverage_note(partial)
+    caption += _coverage_note(partial) + dashes.note()
     return _render([(s, 2) for s in sequences], ["AEE", "% Outlier"] * len(sequences), blocks, fmt, caption)
 
 
@@ -385,15 +417,22 @@ def egomotion_table(rows: Iterable[EgomotionRow], fmt: str = "markdown", include
     body = []
     partial: list[str] = []
     counts: dict[str, dict[str, str]] = {seq: {} for seq in sequences}
+    dashes = _Dashes()
     for r in rows:
         cells = [_label(r.method, r.published)]
         for seq in sequences:
             arpe, arre = r.results.get(seq, (None, None))
+            where = f"{r.method}, {seq}"
+            held = seq in r.results
+            why_arpe = (_Dashes.NOT_EVALUATED if not held else "ARPE of a rotation-only result (no translation)"
+                        if arpe is None else "ARPE: no window with a predicted and a GT translation")
+            why_arre = "no window scored" if held else _Dashes.NOT_EVALUATED
             if not r.published and seq in r.results:
                 n_arpe, n_arre = r.windows.get(seq, (None, None))
                 counts[seq][r.method] = ("not stated" if n_arre is None else str(n_arre) if n_arpe in (None, n_arre)
                                          else f"{n_arpe} (ARPE), {n_arre} (ARRE)")
-            cells += [_cell(arpe, 2, f"{r.method}, {seq}: ARPE"), _cell(arre, 5, f"{r.method}, {seq}: ARRE")]
+            cells += [dashes.add(_cell(arpe, 2, f"{where}: ARPE"), why_arpe, where),
+                      dashes.add(_cell(arre, 5, f"{where}: ARRE"), why_arre, where)]
             n, total = r.coverage.get(seq, (0, 0))
             if (arpe is not None or arre is not None) and n < total:
                 partial.append(f"{r.method}, {seq}: {n} / {total}")
@@ -409,7 +448,7 @@ def egomotion_table(rows: Iterable[EgomotionRow], fmt: str = "markdown", include
                     "is ||logm(R_pred^T R_gt)||_2, not stated further.")
     caption += _section_note(rows, sequences, lambda r, seq: [seq])
     caption += _windows_note(list(counts.items()))
-    caption += _coverage_note(partial)
+    caption += _coverage_note(partial) + dashes.note()
     return _render([(s, 2) for s in sequences], ["ARPE (deg)", "ARRE (rad)"] * len(sequences),
                    [(None, body)], fmt, caption)
 
@@ -425,16 +464,20 @@ def depth_table(rows: Iterable[DepthRow], fmt: str = "markdown", include_publish
     rows = list(rows) + published
     body, partial, gaps = [], [], []
     counts: dict[str, dict[str, str]] = {seq: {} for seq in sequences}
+    dashes = _Dashes()
     for r in rows:
         cells = [_label(r.method, r.published)]
         for seq in sequences:
             by_thr = r.results.get(seq, {})
+            where = f"{r.method}, {seq}"
             if not r.published and seq in r.results:
                 n = {c: r.windows.get(seq, {}).get(c) for c in thresholds}
                 counts[seq][r.method] = ("not stated" if None in n.values() else str(n[thresholds[0]])
                                          if len(set(n.values())) == 1
                                          else ", ".join(f"{k} at {c} m" for c, k in n.items()))
-            cells += [_cell(by_thr.get(c), 2, f"{r.method}, {seq}: depth error at {c} m") for c in thresholds]
+            cells += [dashes.add(_cell(by_thr.get(c), 2, f"{where}: depth error at {c} m"),
+                                 "no frame scored at the threshold" if seq in r.results else _Dashes.NOT_EVALUATED,
+                                 f"{where}, {c} m" if seq in r.results else where) for c in thresholds]
             left_out = {c: n for c, n in r.skipped.get(seq, {}).items() if n and c in thresholds}
             if left_out:
                 partial.append(f"{r.method}, {seq}: " + ", ".join(f"{n} at {c} m" for c, n in sorted(left_out.items())))
@@ -462,6 +505,7 @@ def depth_table(rows: Iterable[DepthRow], fmt: str = "markdown", include_publish
     caption += _coverage_note(gaps, "a flagged window, one without a GT depth frame near its start or without "
                                     "events, one without an event pixel of GT depth below the threshold, or one "
                                     "whose prediction is not finite there, is left out; scored / evaluated")
+    caption += dashes.note()
     return _render([(s, len(thresholds)) for s in sequences], [f"{c} m" for c in thresholds] * len(sequences),
                    [(None, body)], fmt, caption)
 
@@ -601,6 +645,19 @@ def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Resu
                     row.windows[(seq, dt)] = int(m["n_windows"])
                 if "n_windows" in m and "n_windows_total" in m:
                     row.coverage[(seq, dt)] = (int(m["n_windows"]), _windows_evaluated(data))
+            elif isinstance(data.get("flow_not_evaluated"), dict) and "dt" in data:
+                # an evaluation that scored no window (every one flagged, or none in the section): its row's
+                # cells are "-", and the caption says why (it had no row at all, or a "-" like a missing file)
+                dt = _number(data["dt"], "dt", integer=True)
+                key = ("flow", method, seq, dt)
+                if key in seen:
+                    raise TableError(f"{path}: {method} / {seq} / dt={dt} already given by {seen[key]}{_RENAME}")
+                seen[key] = path
+                counts = data["flow_not_evaluated"].get("status_counts") or {}
+                row = flow.setdefault(method, FlowRow(method, protocol=(data.get("protocol") or {}).get("name")))
+                row.section[seq] = section
+                row.not_scored[(seq, dt)] = "evaluated, no window scored" + (
+                    " (" + ", ".join(f"{k} {n}" for k, n in sorted(counts.items())) + ")" if counts else "")
             # a rotation-only result (no linear velocity) gives its row an ARRE and no ARPE
             rotation_only = "egomotion" not in data and (data.get("rotation") or {}).get("arre_rad") is not None
             if "egomotion" in data or rotation_only:

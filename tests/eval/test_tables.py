@@ -336,7 +336,7 @@ def test_depth_cells_over_part_of_the_windows_are_stated(tmp_path):
             "without events, one without an event pixel of GT depth below the threshold, or one whose prediction "
             "is not finite there, is left out; scored / evaluated): gappy, outdoor_day1: 12 / 16 at 10 m, "
             "10 / 16 at 20 m, 0 / 16 at 30 m; sectioned, outdoor_day1: 12 / 16 at 30 m.") in text
-    note = text[text.index("Cells over part"):]
+    note = text[text.index("Cells over part"):text.index("A '-' cell")]
     assert "full, outdoor" not in note and "old, outdoor" not in note
     same = DepthRow("m", {"outdoor_day1": {10: 1.0, 20: 1.0, 30: 1.0}},
                     coverage={"outdoor_day1": {10: (9, 16), 20: (9, 16), 30: (9, 16)}})
@@ -445,3 +445,25 @@ def test_every_table_says_how_many_windows_each_cell_averages(tmp_path):
     (tmp_path / "c" / "metrics.json").unlink()
     assert "Windows per cell: sim_a, dt = 4 frames: 29 (stereo); 31 (patch)." in flow_table(
         load_results([tmp_path]).flow, sequences=["sim_a"], dts=[4])
+
+
+def test_a_dash_cell_says_why(tmp_path):
+    """A "-" was said nowhere: a method not evaluated on a sequence, an evaluation that scored no window (which had
+    no row at all, as if never run) and a rotation-only result's ARPE looked alike."""
+    write(tmp_path / "a", **flow_entry("sim_a", 1, 0.6, 0.1, method="patch"))
+    write(tmp_path / "b", method="net", sequence="sim_a", dt=1, protocol={"name": "evflownet"},
+          flow_not_evaluated={"n_windows_total": 4, "status_counts": {"pred_not_ok": 4}})
+    write(tmp_path / "c", **flow_entry("sim_b", 1, 0.5, 0.1, method="rot"), rotation={"arre_rad": 0.01})
+    write(tmp_path / "d", **flow_entry("sim_b", 4, 0.5, 0.1, method="deep"), depth={"10": None, "20": 2.0, "30": 3.0})
+    text = results_tables(load_results([tmp_path]), sequences=["sim_a", "sim_b"])
+    flow, ego, depth = [line for line in text.splitlines() if line and not line.startswith("|")]
+    assert "| dt = 1 frame | net | - | - | - | - |" in text
+    assert ("A '-' cell: no evaluation of that method on that sequence among the files; evaluated, no window scored "
+            "(pred_not_ok 4) (net, sim_a, dt = 1).") in flow
+    assert "| rot | - | - | - | 0.01000 |" in text
+    assert ("A '-' cell: no evaluation of that method on that sequence among the files; ARPE of a rotation-only "
+            "result (no translation) (rot, sim_b).") in ego
+    assert "| deep | - | - | - | - | 2.00 | 3.00 |" in text
+    assert "no frame scored at the threshold (deep, sim_b, 10 m)." in depth
+    full = results_tables(load_results([tmp_path / "a"]), sequences=["sim_a"])
+    assert "'-'" not in full
