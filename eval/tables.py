@@ -202,26 +202,29 @@ def _frames(dt) -> str:
 
 def _dt_note(rows, sequences) -> str:
     """The caption's sentence on the windows (dt) of an egomotion or depth table's cells, which (unlike the flow
-    table's) have no block per dt: one dt for all, else each cell's (a table of dt = 1 and dt = 4 windows side by
-    side said neither)."""
-    cells: dict[str, list[str]] = {}
-    unknown = []
+    table's) have no block per dt: one dt for all; else each sequence's, where its cells agree; else each cell's
+    (a table of dt = 1 and dt = 4 windows side by side said neither)."""
+    by_seq: dict[str, dict[str, list[str]]] = {}  # {sequence: {dt said: [method, ...]}}
     for r in rows:
         if r.published:
             continue
         for seq in sequences:
             if seq in r.results:
-                if seq in r.dt:
-                    cells.setdefault(_frames(r.dt[seq]), []).append(f"{r.method}, {seq}")
-                else:
-                    unknown.append(f"{r.method}, {seq}")
-    if not cells:
+                said = _frames(r.dt[seq]) if seq in r.dt else "dt not stated"
+                by_seq.setdefault(seq, {}).setdefault(said, []).append(r.method)
+    if not by_seq:
         return ""
-    if len(cells) == 1 and not unknown:
-        return f" Windows of {next(iter(cells))}."
-    parts = [f"{said}: {'; '.join(where)}" for said, where in sorted(cells.items())]
-    if unknown:
-        parts.append("not stated: " + "; ".join(unknown))
+    said_all = {said for cells in by_seq.values() for said in cells}
+    if len(said_all) == 1 and "dt not stated" not in said_all:
+        return f" Windows of {next(iter(said_all))}."
+    if all(len(cells) == 1 for cells in by_seq.values()):
+        seqs: dict[str, list[str]] = {}
+        for seq, cells in by_seq.items():
+            seqs.setdefault(next(iter(cells)), []).append(seq)
+        parts = [f"{said} ({', '.join(s)})" for said, s in seqs.items()]
+        return " Windows of different lengths: " + "; ".join(parts) + "."
+    parts = [f"{seq}: " + "; ".join(f"{said} ({', '.join(m)})" for said, m in cells.items())
+             for seq, cells in by_seq.items()]
     return " Windows of different lengths: " + " | ".join(parts) + "."
 
 

@@ -395,7 +395,10 @@ def test_egomotion_and_depth_tables_state_the_windows_dt(tmp_path):
     assert "Windows of dt = 4 frames." in ego_caption and "Windows of dt = 4 frames." in depth_caption
     write(tmp_path / "b", **flow_entry("sim_a", 1, 0.3, 0.1, method="net"), **ego)
     text = results_tables(load_results([tmp_path / "a", tmp_path / "b"]), sequences=["sim_a"])
-    assert text.count("Windows of different lengths: dt = 1 frame: net, sim_a | dt = 4 frames: stereo, sim_a.") == 2
+    assert text.count("Windows of different lengths: sim_a: dt = 4 frames (stereo); dt = 1 frame (net).") == 2
+    write(tmp_path / "b", **flow_entry("sim_b", 1, 0.3, 0.1, method="net"), **ego)
+    text = results_tables(load_results([tmp_path / "a", tmp_path / "b"]), sequences=["sim_a", "sim_b"])
+    assert text.count("Windows of different lengths: dt = 4 frames (sim_a); dt = 1 frame (sim_b).") == 2
 
 
 def test_the_part_of_each_sequence_scored_is_stated_and_a_mix_is_refused(tmp_path):
