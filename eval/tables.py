@@ -84,6 +84,7 @@ class FlowRow:
     protocol: str | None = None
     coverage: dict = field(default_factory=dict)
     section: dict = field(default_factory=dict)  # {sequence: the part of it scored (_section_label)}
+    data_file: dict = field(default_factory=dict)  # {sequence: the data file its evaluation read (files/data)}
     windows: dict = field(default_factory=dict)  # {cell key: the windows its figures average (_windows_note)}
     not_scored: dict = field(default_factory=dict)  # {cell key: why an evaluation scored no window (its statuses)}
 
@@ -100,6 +101,7 @@ class EgomotionRow:
     arre_norm: str | None = None
     coverage: dict = field(default_factory=dict)
     section: dict = field(default_factory=dict)  # {sequence: the part of it scored (_section_label)}
+    data_file: dict = field(default_factory=dict)  # {sequence: the data file its evaluation read (files/data)}
     windows: dict = field(default_factory=dict)  # {cell key: the windows its figures average (_windows_note)}
     not_scored: dict = field(default_factory=dict)  # {cell key: why an evaluation scored no window (its statuses)}
     dt: dict = field(default_factory=dict)
@@ -128,6 +130,7 @@ class DepthRow:
     skipped: dict = field(default_factory=dict)  # {sequence: {threshold: frames left out (non-finite prediction)}}
     coverage: dict = field(default_factory=dict)
     section: dict = field(default_factory=dict)  # {sequence: the part of it scored (_section_label)}
+    data_file: dict = field(default_factory=dict)  # {sequence: the data file its evaluation read (files/data)}
     windows: dict = field(default_factory=dict)  # {cell key: the windows its figures average (_windows_note)}
     not_scored: dict = field(default_factory=dict)  # {cell key: why an evaluation scored no window (its statuses)}
     dt: dict = field(default_factory=dict)
@@ -287,6 +290,23 @@ class _Dashes:
         return " A '-' cell: " + "; ".join(parts) + "."
 
 
+def _data_files_note(rows, sequences, keys) -> str:
+    """The caption's sentence on a sequence whose cells were evaluated on different data files (two simulated
+    runs of one name, a file re-made or renamed with ``--sequence``): each file and its methods. Nothing where each
+    sequence's cells share one file (or the metrics files do not say)."""
+    said = []
+    for seq in sequences:
+        by_file: dict[str, list[str]] = {}
+        for r in rows:
+            if not r.published and any(k in r.results or k in r.not_scored for k in keys(r, seq)) \
+                    and seq in r.data_file:
+                by_file.setdefault(r.data_file[seq], []).append(r.method)
+        if len(by_file) > 1:
+            said.append(f"{seq}: " + "; ".join(f"{f} ({', '.join(m)})" for f, m in by_file.items()))
+    return (" Cells of one sequence evaluated on different data files (not one recording): " + " | ".join(said)
+            + ".") if said else ""
+
+
 def _windows_note(columns: list[tuple[str, dict[str, str]]]) -> str:
     """The caption's sentence on the windows each cell averages: ``columns`` = ``[(column, {method: count}), ...]``
     (a count as the caption says it; a method whose file does not say: "not stated"). A column's count is said
@@ -406,6 +426,7 @@ def flow_table(rows: Iterable[FlowRow], fmt: str = "markdown", include_published
                     "row as given there), under their own evaluation (EV-FlowNet's: the central 256 x 256 crop), not "
                     "necessarily this table's protocol.")
     caption += _section_note(rows, sequences, lambda r, seq: [(seq, int(dt)) for dt in dts])
+    caption += _data_files_note(rows, sequences, lambda r, seq: [(seq, int(dt)) for dt in dts])
     caption += _windows_note([(f"{seq}, {_frames(dt)}", c) for (seq, dt), c in counts.items()])
     caption += _coverage_note(partial) + dashes.note()
     return _render([(s, 2) for s in sequences], ["AEE", "% Outlier"] * len(sequences), blocks, fmt, caption)
@@ -450,6 +471,7 @@ def egomotion_table(rows: Iterable[EgomotionRow], fmt: str = "markdown", include
                     "SFMLearner as trained and evaluated there), under their own evaluation; the ARRE norm there "
                     "is ||logm(R_pred^T R_gt)||_2, not stated further.")
     caption += _section_note(rows, sequences, lambda r, seq: [seq])
+    caption += _data_files_note(rows, sequences, lambda r, seq: [seq])
     caption += _windows_note(list(counts.items()))
     caption += _coverage_note(partial) + dashes.note()
     return _render([(s, 2) for s in sequences], ["ARPE (deg)", "ARRE (rad)"] * len(sequences),
@@ -504,6 +526,7 @@ def depth_table(rows: Iterable[DepthRow], fmt: str = "markdown", include_publish
                     "depth is scored at the 30 m cap since 2026-12-15, left out before) on "
                     "a pixel it scores: " + "; ".join(partial) + ".")
     caption += _section_note(rows, sequences, lambda r, seq: [seq])
+    caption += _data_files_note(rows, sequences, lambda r, seq: [seq])
     caption += _windows_note(list(counts.items()))
     caption += _coverage_note(gaps, "a flagged window, one without a GT depth frame near its start or without "
                                     "events, one without an event pixel of GT depth below the threshold, or one "
@@ -623,6 +646,7 @@ def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Resu
             seq = str(data["sequence"])
             section = _section_label(data.get("section"))
             section_from.setdefault(seq, {}).setdefault(section, path)
+            data_file = (data.get("files") or {}).get("data")
             if "sequence_metrics" in data:
                 if "dt" not in data:
                     raise TableError(f"{path}: missing key 'dt'")
@@ -640,6 +664,8 @@ def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Resu
                     protocols.setdefault(proto, path)
                 row = flow.setdefault(method, FlowRow(method, protocol=proto))
                 row.section[seq] = section
+                if data_file is not None:
+                    row.data_file[seq] = str(data_file)
                 if row.protocol != proto and not allow_mixed_protocols:
                     raise TableError(f"{path}: method {method} mixes protocols {row.protocol!r} and {proto!r}")
                 row.results[(seq, dt)] = (_real(m["aee"], f"{path}: sequence_metrics/aee"),
@@ -659,6 +685,8 @@ def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Resu
                 counts = data["flow_not_evaluated"].get("status_counts") or {}
                 row = flow.setdefault(method, FlowRow(method, protocol=(data.get("protocol") or {}).get("name")))
                 row.section[seq] = section
+                if data_file is not None:
+                    row.data_file[seq] = str(data_file)
                 row.not_scored[(seq, dt)] = "evaluated, no window scored" + (
                     " (" + ", ".join(f"{k} {n}" for k, n in sorted(counts.items())) + ")" if counts else "")
             # a rotation-only result (no linear velocity) gives its row an ARRE and no ARPE
@@ -672,6 +700,8 @@ def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Resu
                 norm = e.get("arre_norm")
                 row_e = ego.setdefault(method, EgomotionRow(method, arre_norm=norm))
                 row_e.section[seq] = section
+                if data_file is not None:
+                    row_e.data_file[seq] = str(data_file)
                 # a row's ARRE cells share the one norm its caption states (that of the first file read was
                 # stated for all: a later file's frobenius ARRE, sqrt(2) x the angle, was labelled an angle)
                 first = norm_from.setdefault(method, path)
@@ -703,6 +733,8 @@ def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Resu
                 seen[key] = path
                 row_d = depth.setdefault(method, DepthRow(method))
                 row_d.section[seq] = section
+                if data_file is not None:
+                    row_d.data_file[seq] = str(data_file)
                 if data.get("dt") is not None:
                     row_d.dt[seq] = _number(data["dt"], "dt", integer=True)
                 # (null: no frame scored at that threshold, as cmax evaluate writes a NaN; shown as "-")

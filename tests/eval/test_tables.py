@@ -470,3 +470,21 @@ def test_a_dash_cell_says_why(tmp_path):
     assert "no frame scored at the threshold (deep, sim_b, 10 m)." in depth
     full = results_tables(load_results([tmp_path / "a"]), sequences=["sim_a"])
     assert "'-'" not in full
+
+
+def test_a_sequence_evaluated_on_different_data_files_is_labelled(tmp_path):
+    """Two recordings of one name (two simulated runs of sim_a with other seeds, or a file renamed by cmax evaluate
+    --sequence) shared a column as if one recording."""
+    ego = {"arpe_deg": 9.0, "arre_rad": 0.01, "arre_norm": "angle"}
+    write(tmp_path / "a", **flow_entry("sim_a", 1, 0.6, 0.1, method="patch"),
+          files={"data": "/runs/1/sim_a_data.hdf5"}, egomotion=ego)
+    write(tmp_path / "b", **flow_entry("sim_a", 1, 0.4, 0.1, method="net"),
+          files={"data": "/runs/1/sim_a_data.hdf5"})
+    assert "different data files" not in results_tables(load_results([tmp_path]), sequences=["sim_a"])
+    write(tmp_path / "c", **flow_entry("sim_a", 1, 0.5, 0.1, method="stereo"),
+          files={"data": "/runs/2/sim_a_data.hdf5"}, egomotion=ego)
+    text = results_tables(load_results([tmp_path]), sequences=["sim_a"])
+    flow, ego = [line for line in text.splitlines() if line and not line.startswith("|")]
+    assert ("Cells of one sequence evaluated on different data files (not one recording): sim_a: "
+            "/runs/1/sim_a_data.hdf5 (patch, net); /runs/2/sim_a_data.hdf5 (stereo).") in flow
+    assert "sim_a: /runs/1/sim_a_data.hdf5 (patch); /runs/2/sim_a_data.hdf5 (stereo)." in ego
