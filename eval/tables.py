@@ -177,11 +177,18 @@ def _real(value, where: str) -> float:
 
 
 def _cell(value, digits: int, where: str) -> str:
-    """A figure with ``digits`` decimals; "-" for a missing (None) or non-finite one (a float32 NaN was "nan")."""
+    """A figure with ``digits`` decimals; "-" for a missing (None) or non-finite one (a float32 NaN was "nan"); one
+    above 0 that rounds to 0 as "<0.05" (at 1 decimal: a 0.0008 % outlier share was "0.0", a method's exact 0.0
+    beside it), said in the caption (:func:`_render`)."""
     if value is None:
         return "-"
     v = _real(value, where)
-    return f"{v:.{digits}f}" if math.isfinite(v) else "-"
+    if not math.isfinite(v):
+        return "-"
+    text = f"{v:.{digits}f}"
+    if v != 0 and float(text) == 0:
+        return ("<" if v > 0 else ">-") + f"{5 * 10.0 ** -(digits + 1):.{digits + 1}f}"
+    return text
 
 
 _LATEX = {"\\": r"\textbackslash{}", "_": r"\_", "%": r"\%", "&": r"\&", "#": r"\#", "$": r"\$",
@@ -333,6 +340,10 @@ def _render(groups: list[tuple[str, int]], subs: list[str], blocks: list[tuple[s
             fmt: str, caption: str | None) -> str:
     """groups: top header (label, span) over the value columns; subs: one label per value column;
     blocks: (block title or None, rows of [method, values...])."""
+    marks = sorted({v for _, rows in blocks for row in rows for v in row[1:] if v[:1] in "<>"})
+    if marks:
+        caption = (caption or "") + (f" A {' / '.join(repr(m) for m in marks)} cell: a figure that is not 0 but "
+                                     "rounds to 0 at its column's precision.")
     if fmt == "markdown":
         titled = any(title is not None for title, _ in blocks)
         head = (["Block"] if titled else []) + ["Method"]
@@ -369,7 +380,8 @@ def _render(groups: list[tuple[str, int]], subs: list[str], blocks: list[tuple[s
             if title is not None:
                 lines.append(rf"\multicolumn{{{ncols}}}{{l}}{{{_latex_escape(title)}}} \\")
             for row in rows:
-                lines.append(" & ".join([_latex_escape(row[0])] + row[1:]) + r" \\")
+                values = [v.replace("<", "$<$").replace(">", "$>$") for v in row[1:]]  # (text mode: "<" is "¡")
+                lines.append(" & ".join([_latex_escape(row[0])] + values) + r" \\")
         lines += [r"\bottomrule", r"\end{tabular}"]
         if caption:  # (a comment: a line break in a name would end it)
             lines.append("% " + " ".join(caption.split()))

@@ -42,7 +42,7 @@ def test_flow_table_markdown_layout():
     assert lines[0] == ("| Block | Method | outdoor_day1 AEE | outdoor_day1 % Outlier | indoor_flying1 AEE | "
                         "indoor_flying1 % Outlier | indoor_flying2 AEE | indoor_flying2 % Outlier | "
                         "indoor_flying3 AEE | indoor_flying3 % Outlier |")
-    assert lines[2] == "| dt = 1 frame | ours | 0.35 | 0.0 | - | - | - | - | - | - |"
+    assert lines[2] == "| dt = 1 frame | ours | 0.35 | <0.05 | - | - | - | - | - | - |"  # (0.04: not 0.0)
     assert lines[3] == ("| dt = 1 frame | Zhu et al. 2019 (published) | 0.32 | 0.0 | 0.58 | 0.0 | "
                         "1.02 | 4.0 | "
                         "0.87 | 3.0 |")
@@ -488,3 +488,16 @@ def test_a_sequence_evaluated_on_different_data_files_is_labelled(tmp_path):
     assert ("Cells of one sequence evaluated on different data files (not one recording): sim_a: "
             "/runs/1/sim_a_data.hdf5 (patch, net); /runs/2/sim_a_data.hdf5 (stereo).") in flow
     assert "sim_a: /runs/1/sim_a_data.hdf5 (patch); /runs/2/sim_a_data.hdf5 (stereo)." in ego
+
+
+def test_a_figure_that_rounds_to_zero_is_not_shown_as_zero():
+    """A 0.0008 % outlier share was "0.0", the same as a method's exact 0.0 beside it (the demo's dt = 4 stereo and
+    monocular rows on the indoor sequence)."""
+    rows = [FlowRow("stereo", {("sim_a", 4): (0.23, 0.0008)}), FlowRow("mono", {("sim_a", 4): (0.33, 0.0)}),
+            FlowRow("net", {("sim_a", 4): (0.004, 0.05)})]
+    text = flow_table(rows, sequences=["sim_a"], dts=[4])
+    assert "| dt = 4 frames | stereo | 0.23 | <0.05 |" in text and "| dt = 4 frames | mono | 0.33 | 0.0 |" in text
+    assert "| dt = 4 frames | net | <0.005 | 0.1 |" in text
+    assert "A '<0.005' / '<0.05' cell: a figure that is not 0 but rounds to 0 at its column's precision." in text
+    assert r"stereo & 0.23 & $<$0.05 \\" in flow_table(rows, "latex", sequences=["sim_a"], dts=[4])
+    assert "rounds to 0" not in flow_table(rows[1:2], sequences=["sim_a"], dts=[4])
