@@ -33,7 +33,7 @@ def save_comparison_figure(path: str | os.PathLike, data_path, gt_path, results:
         path: the PNG (written atomically). data_path, gt_path: the sequence's MVSEC files.
         window: the window index (default: the middle window that every result solved, status ``ok``,
             and the GT covers, and, given ``section``, that lies inside it).
-        title: figure title. camera: the events' camera.
+        title: figure title, before the window's index and times. camera: the events' camera.
         section: ``(t_start, t_end)`` in seconds, an evaluated section
             (:func:`eval.protocols.section_time_range`): the default window is one that ``cmax evaluate``
             scores, ``t_start <= t0`` and ``t1 <= t_end``.
@@ -94,6 +94,8 @@ def save_comparison_figure(path: str | os.PathLike, data_path, gt_path, results:
         aee = float(np.hypot(*(flow - gt))[scored].mean()) if scored.any() else float("nan")
         flow_panel(ax, flow, has, max_flow=scale, title=f"{method}\nAEE {aee:.2f} px here", wheel=False)
     _saturation_note(axes[1:], scale)
-    fig.suptitle(title or f"window {k}: {t0:.3f}-{t1:.3f} s", fontsize=9)
+    # (a given title replaced the window's: the demo's figure said its sequence and dt, not which window it drew)
+    said = f"window {k}: {t0:.3f}-{t1:.3f} s"
+    fig.suptitle(f"{title}; {said}" if title else said, fontsize=9)
     fig.tight_layout()
     return save_figure_png(fig, path)

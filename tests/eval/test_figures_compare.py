@@ -84,6 +84,10 @@ def test_the_default_window_lies_inside_a_given_section(seq, tmp_path, monkeypat
     assert k not in inside and titles[0].startswith(f"window {k}: ")
     t0, t1 = windows[inside[1]][:2]
     assert titles[1] == f"window {inside[1]}: {t0:.3f}-{t1:.3f} s"
+    compare.save_comparison_figure(tmp_path / "d.png", seq["data"], seq["gt"], {"zero": result}, section=section,
+                                   title="sim, dt = 1 frame")  # (a title kept the window unsaid)
+    said = saved["d.png"][0].figure._suptitle.get_text()
+    assert said == f"sim, dt = 1 frame; window {inside[1]}: {t0:.3f}-{t1:.3f} s"
     with pytest.raises(FigureError, match=r"covered by the GT inside the evaluated section \[5000\.000, 5001\.000\]"):
         compare.save_comparison_figure(tmp_path / "c.png", seq["data"], seq["gt"], {"zero": result},
                                        section=(5000.0, 5001.0))
