@@ -111,7 +111,16 @@ from cmax.stereo import DEPTH_METHODS, DEPTH_SAMPLINGS, MATCH_WINDOWS
 from cmax.stereo_sync import SYNC_TOLERANCE_S, check_stereo_sync, event_span, sync_note
 from eval.evaluate import EvaluationError, evaluate_flow
 from eval.protocols import PROTOCOLS
-from eval.tables import FLOW_SEQUENCES, TableError, load_results, results_tables, tables_from_dirs, write_text_atomic
+from eval.tables import (
+    DEPTH_SEQUENCES,
+    EGOMOTION_SEQUENCES,
+    FLOW_SEQUENCES,
+    TableError,
+    load_results,
+    results_tables,
+    tables_from_dirs,
+    write_text_atomic,
+)
 
 __all__ = ["COMMANDS", "CliError", "build_parser", "main"]
 
@@ -1420,10 +1429,18 @@ def _run_tables(args) -> int:
     else:
         text = tables_from_dirs(args.dirs, args.format, args.published,
                                 allow_mixed_protocols=args.allow_mixed_protocols)
-        other = sorted({seq for row in res.flow for seq, _ in row.results} - set(FLOW_SEQUENCES))
-        if other:
-            print(f"cmax tables: note: flow results for {', '.join(other)} are not in the paper's columns; "
-                  "show them with --sequences", file=sys.stderr)
+    # results the columns leave out, in each table (only the flow table's were said, and only without --sequences:
+    # an egomotion result of indoor_flying1 was a row of "-" under the paper's outdoor_day1)
+    if not args.sequences or set(args.sequences) & found:
+        for table, rows, paper in (("flow", res.flow, FLOW_SEQUENCES),
+                                   ("egomotion", res.egomotion, EGOMOTION_SEQUENCES),
+                                   ("depth", res.depth, DEPTH_SEQUENCES)):
+            held = {key[0] if isinstance(key, tuple) else key for row in rows for key in row.results}
+            other = sorted(held - set(args.sequences or paper))
+            if other:
+                print(f"cmax tables: note: {table} results for {', '.join(other)} are not in "
+                      + ("the --sequences columns; add them there" if args.sequences
+                         else "the paper's columns; show them with --sequences"), file=sys.stderr)
     if dsec:
         text += "\n" + dsec_flow_table(dsec, args.format)
     print(text, end="" if text.endswith("\n") else "\n")

@@ -380,3 +380,28 @@ def test_simulate_then_evaluate_exact_gt(tmp_path, capsys):
     m = json.loads((tmp_path / "ev" / "metrics.json").read_text())
     assert m["sequence_metrics"]["n_windows"] >= 1
     assert m["sequence_metrics"]["aee"] < 1e-3 and m["sequence_metrics"]["outlier_pct"] == 0.0
+
+
+def test_tables_say_results_that_no_column_shows(tmp_path, capsys):
+    """Only the flow table's results outside the paper's columns were said, and only without --sequences: an
+    egomotion or depth result of another sequence than outdoor_day1 was a row of "-", unremarked."""
+    out = tmp_path / "ev"
+    out.mkdir()
+    (out / "metrics.json").write_text(json.dumps(
+        {"method": "m", "sequence": "indoor_flying1", "dt": 1, "protocol": {"name": "standard"},
+         "sequence_metrics": {"aee": 1.0, "outlier_pct": 0.0, "n_windows": 4},
+         "egomotion": {"arpe_deg": 9.0, "arre_rad": 0.01, "arre_norm": "angle"},
+         "depth": {"10": 1.0, "20": 2.0, "30": 3.0}}))
+    rc, stdout, err = cli(capsys, "tables", out)
+    assert rc == 0 and "| dt = 1 frame | m | - | - | 1.00 | 0.0 |" in stdout
+    assert "flow results for" not in err
+    for table in ("egomotion", "depth"):
+        assert (f"cmax tables: note: {table} results for indoor_flying1 are not in the paper's columns; show them "
+                "with --sequences") in err
+    (tmp_path / "ev2").mkdir()
+    other = json.loads((out / "metrics.json").read_text()) | {"sequence": "sim_b"}
+    (tmp_path / "ev2" / "metrics.json").write_text(json.dumps(other))
+    rc, stdout, err = cli(capsys, "tables", out, tmp_path / "ev2", "--sequences", "indoor_flying1")
+    assert rc == 0 and "| m | 9.00 | 0.01000 |" in stdout
+    for table in ("flow", "egomotion", "depth"):
+        assert f"cmax tables: note: {table} results for sim_b are not in the --sequences columns; add them there" in err
