@@ -847,6 +847,7 @@ def dsec_flow_table(files: Iterable, fmt: str = "markdown") -> str:
     rows: dict[str, dict[str, dict]] = {}
     seen: dict[tuple, Path] = {}
     partial = []
+    scored_of: dict[tuple, int] = {}  # {(method, sequence): windows its figures pool}
     for path in map(Path, files):
         try:
             data = json.loads(path.read_text())
@@ -861,22 +862,29 @@ def dsec_flow_table(files: Iterable, fmt: str = "markdown") -> str:
             raise TableError(f"{path}: {method} on {seq} is also in {seen[(method, seq)]}")
         seen[(method, seq)] = path
         rows.setdefault(method, {})[seq] = figures
+        scored_of[(method, seq)] = scored
         if scored < total:
             partial.append(f"{method}, {seq}: {scored} / {total}")
     if not rows:
         raise TableError("no DSEC score file (cmax evaluate-dsec-flow --out SCORES.json)")
     sequences = sorted({seq for r in rows.values() for seq in r})
     body = []
+    dashes = _Dashes()
     for method, by_seq in rows.items():
         cells = [method]
         for seq in sequences:
             f = by_seq.get(seq, {})
-            cells += [_cell(f.get(key), digits, f"{method}, {seq}: {label}") for key, label, digits in _DSEC_COLUMNS]
+            why = "no window scored" if seq in by_seq else _Dashes.NOT_EVALUATED
+            cells += [dashes.add(_cell(f.get(key), digits, f"{method}, {seq}: {label}"), why, f"{method}, {seq}")
+                      for key, label, digits in _DSEC_COLUMNS]
         body.append(cells)
     caption = ("DSEC optical flow (forward, the rectified left event camera): EPE in pixels, 1PE / 3PE the share "
                "of valid GT pixels with an endpoint error above 1 / 3 px, AE in degrees; pooled over every valid "
                "pixel of the scored windows (cmax evaluate-dsec-flow).")
+    caption += _windows_note([(seq, {m: str(scored_of[(m, seq)]) for m in rows if (m, seq) in scored_of})
+                              for seq in sequences])
     if partial:
         caption += " Windows scored of the GT's: " + "; ".join(partial) + "."
+    caption += dashes.note()
     return _render([(seq, len(_DSEC_COLUMNS)) for seq in sequences], [label for _, label, _ in _DSEC_COLUMNS]
                    * len(sequences), [(None, body)], fmt, caption)

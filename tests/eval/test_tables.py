@@ -501,3 +501,23 @@ def test_a_figure_that_rounds_to_zero_is_not_shown_as_zero():
     assert "A '<0.005' / '<0.05' cell: a figure that is not 0 but rounds to 0 at its column's precision." in text
     assert r"stereo & 0.23 & $<$0.05 \\" in flow_table(rows, "latex", sequences=["sim_a"], dts=[4])
     assert "rounds to 0" not in flow_table(rows[1:2], sequences=["sim_a"], dts=[4])
+
+
+def test_the_dsec_table_says_the_windows_of_each_cell_and_why_one_is_missing(tmp_path):
+    """The DSEC table said a cell's windows only where fewer than the GT's were scored, and a method without a
+    score file of a sequence was a silent "-"."""
+    from eval.tables import dsec_flow_table
+
+    def score(name, method, seq, scored, total):
+        path = tmp_path / f"{name}.json"
+        path.write_text(json.dumps({"protocol": "dsec_forward", "method": method, "sequence": seq,
+                                    "pooled": {"epe_px": 1.0, "1pe_percent": 20.0, "3pe_percent": 5.0, "ae_deg": 3.0},
+                                    "n_scored": scored, "n_gt_windows": total}))
+        return path
+
+    files = [score("a", "patch", "zurich_a", 10, 10), score("b", "net", "zurich_a", 8, 10),
+             score("c", "patch", "zurich_b", 5, 5)]
+    text = dsec_flow_table(files)
+    assert "| net | 1.000 | 20.00 | 5.00 | 3.00 | - | - | - | - |" in text
+    assert "Windows per cell: zurich_a: 10 (patch); 8 (net) | zurich_b: 5." in text
+    assert "A '-' cell: no evaluation of that method on that sequence among the files." in text
