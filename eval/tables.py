@@ -449,7 +449,9 @@ def egomotion_table(rows: Iterable[EgomotionRow], fmt: str = "markdown", include
     """ARPE (deg) and ARRE (rad) per sequence, a row per method; ARRE norms are stated in the caption."""
     published = [r for r in (PUBLISHED_EGOMOTION if flag("include_published", include_published, TableError) else ())
                  if any(seq in r.results for seq in sequences)]  # (a row of "-" said nothing: as the flow table's)
-    rows = list(rows) + published
+    # a method without a figure in the columns has no row, as in the flow table (its results are for other
+    # sequences: cmax tables says which)
+    rows = [r for r in rows if any(seq in r.results for seq in sequences)] + published
     body = []
     partial: list[str] = []
     counts: dict[str, dict[str, str]] = {seq: {} for seq in sequences}
@@ -498,7 +500,7 @@ def depth_table(rows: Iterable[DepthRow], fmt: str = "markdown", include_publish
     evaluated (:attr:`DepthRow.coverage`)."""
     published = [r for r in (PUBLISHED_DEPTH if flag("include_published", include_published, TableError) else ())
                  if any(seq in r.results for seq in sequences)]  # (a row of "-" said nothing: as the flow table's)
-    rows = list(rows) + published
+    rows = [r for r in rows if any(seq in r.results for seq in sequences)] + published  # (as the egomotion table's)
     body, partial, gaps = [], [], []
     counts: dict[str, dict[str, str]] = {seq: {} for seq in sequences}
     dashes = _Dashes()
@@ -800,9 +802,15 @@ def results_tables(res: Results, fmt: str = "markdown", include_published: bool 
     parts = []
     if res.flow or include_published:
         parts.append(flow_table(res.flow, fmt, include_published, **cols))
-    if res.egomotion:
+    # (a table none of whose rows has a figure in its columns would be its header alone: cmax tables notes the
+    # results the columns leave out)
+    def shown(rows, published, default) -> bool:
+        seqs = cols.get("sequences", default)
+        return any(seq in r.results for r in rows + (list(published) if include_published else []) for seq in seqs)
+
+    if res.egomotion and shown(res.egomotion, PUBLISHED_EGOMOTION, EGOMOTION_SEQUENCES):
         parts.append(egomotion_table(res.egomotion, fmt, include_published, **cols))
-    if res.depth:
+    if res.depth and shown(res.depth, PUBLISHED_DEPTH, DEPTH_SEQUENCES):
         parts.append(depth_table(res.depth, fmt, include_published, **cols))
     return "\n".join(parts)
 

@@ -521,3 +521,19 @@ def test_the_dsec_table_says_the_windows_of_each_cell_and_why_one_is_missing(tmp
     assert "| net | 1.000 | 20.00 | 5.00 | 3.00 | - | - | - | - |" in text
     assert "Windows per cell: zurich_a: 10 (patch); 8 (net) | zurich_b: 5." in text
     assert "A '-' cell: no evaluation of that method on that sequence among the files." in text
+
+
+def test_a_method_without_a_figure_in_the_columns_has_no_egomotion_or_depth_row():
+    """As in the flow table (and for the published rows): the egomotion and depth tables gave a method whose results
+    are for other sequences a row of "-" under the paper's columns."""
+    ego = [EgomotionRow("sim", {"sim_a": (8.0, 0.009)}), EgomotionRow("real", {"outdoor_day1": (9.0, 0.01)})]
+    text = egomotion_table(ego, include_published=True)
+    assert "| sim |" not in text and "| real | 9.00 | 0.01000 |" in text and "| SFMLearner (published) |" in text
+    deep = [DepthRow("sim", {"sim_a": {10: 1.0}}), DepthRow("real", {"outdoor_night1": {10: 2.0, 20: 3.0, 30: 4.0}})]
+    text = depth_table(deep)
+    assert "| sim |" not in text and "| real | - | - | - | 2.00 | 3.00 | 4.00 | - | - | - | - | - | - |" in text
+    res = Results([], ego, deep)
+    assert "ARPE" in results_tables(res) and "10 m" in results_tables(res)  # (real's figures)
+    res = Results([FlowRow("sim", {("sim_a", 1): (1.0, 2.0)})], ego[:1], deep[:1])
+    assert "ARPE" not in results_tables(res) and "10 m" not in results_tables(res)  # (not a header alone)
+    assert "ARPE" in results_tables(res, include_published=True)  # (the published rows' own)
