@@ -1411,8 +1411,10 @@ def _run_tables(args) -> int:
                                "files (cmax evaluate-dsec-flow --out), whose table takes every sequence they score")
         text = dsec_flow_table(dsec, args.format)
         print(text, end="")
-        if args.out is not None:
-            print(f"cmax tables: -> {write_text_atomic(args.out, text)}", file=sys.stderr)
+        if args.out is not None:  # (as the MVSEC tables' --out, a file replaced is said: README)
+            replaced = Path(args.out).exists()
+            print(f"cmax tables: -> {write_text_atomic(args.out, text)}{' (replaced)' if replaced else ''}",
+                  file=sys.stderr)
         return 0
     args.dirs = mvsec_dirs
     res = load_results(args.dirs, allow_mixed_protocols=args.allow_mixed_protocols)

@@ -294,6 +294,11 @@ def test_score_files_make_a_table(tmp_path, capsys):
             f"{f['ae_deg']:.2f} |") in text
     assert "| learned_flow | " in text and "zurich_city_11_a EPE" in text
     assert "Windows scored of the GT's: learned_flow, zurich_city_11_a: 3 / 4." in text
+    # --out: written, and a file replaced is said (as the MVSEC tables' --out; it was not)
+    for said in ("", " (replaced)"):
+        assert main(["tables", str(tmp_path / "scores"), "--out", str(tmp_path / "t.md")]) == 0
+        assert capsys.readouterr().err == f"cmax tables: -> {tmp_path / 't.md'}{said}\n"
+        assert (tmp_path / "t.md").read_text() == text
     evaluate_dsec_flow(a, gt, tmp_path / "scores" / "again.json")
     with pytest.raises(TableError, match="patch_flow on zurich_city_11_a is also in"):
         dsec_flow_table(sorted((tmp_path / "scores").glob("*.json")))
