@@ -428,9 +428,9 @@ def flow_table(rows: Iterable[FlowRow], fmt: str = "markdown", include_published
                     partial.append(f"{r.method}, {seq}, dt = {dt}: {n} / {total}")
             body.append(cells)
         blocks.append((_frames(dt), body))
-    caption = ("AEE in pixels; % outlier per the protocol (standard: the full frame, minus the car hood "
-               "outdoors, share of pixels with EE > 3 px; evflownet: EV-FlowNet's central 256 x 256 crop, "
-               "1 - share with EE < 3 px).")
+    caption = ("AEE in pixels, over the pixels with at least one event and a nonzero GT flow; % outlier per the "
+               "protocol (standard: the full frame, minus the car hood outdoors, share of pixels with EE > 3 px; "
+               "evflownet: EV-FlowNet's central 256 x 256 crop, 1 - share with EE < 3 px).")
     if protocols:
         caption += " Protocol: " + ", ".join(protocols) + "."
     if include_published:
@@ -566,6 +566,29 @@ _RENAME = ("; give the evaluations different method names (`cmax evaluate --meth
            "the metrics file's 'method'), or pass only one of them")
 
 
+def _protocol_label(protocol) -> str | None:
+    """A metrics file's flow protocol as the tables name it: its ``name`` where its settings are that preset's
+    (:data:`eval.protocols.PROTOCOLS`) or not recorded (a file written by hand), else the name and the settings
+    that differ. ``get_protocol(name, **overrides)`` keeps the preset's name: a "standard" without the event mask
+    was tabulated as "standard", beside (and never refused as mixed with) the preset's."""
+    from eval.protocols import PROTOCOLS
+
+    if not isinstance(protocol, dict) or not protocol.get("name"):
+        return None
+    name = str(protocol["name"])
+    preset = PROTOCOLS.get(name)
+    settings = {k: v for k, v in protocol.items() if k != "name"}
+    if preset is None:
+        changed = settings
+    else:
+        ref = json.loads(json.dumps(preset.to_dict()))
+        changed = {k: v for k, v in settings.items() if ref.get(k, v) != v}
+    if not changed:
+        return name
+    return f"{name} ({'settings' if preset is None else 'changed'}: " + ", ".join(
+        f"{k}={v!r}" for k, v in sorted(changed.items())) + ")"
+
+
 def _norm_said(norm) -> str:
     """How a metrics file's ``arre_norm`` is named in a message."""
     return f"ARRE norm {norm!r}" if norm is not None else "no ARRE norm"
@@ -673,7 +696,7 @@ def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Resu
                 if key in seen:
                     raise TableError(f"{path}: {method} / {seq} / dt={dt} already given by {seen[key]}{_RENAME}")
                 seen[key] = path
-                proto = (data.get("protocol") or {}).get("name")
+                proto = _protocol_label(data.get("protocol"))
                 if proto:
                     protocols.setdefault(proto, path)
                 row = flow.setdefault(method, FlowRow(method, protocol=proto))
@@ -697,7 +720,7 @@ def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Resu
                     raise TableError(f"{path}: {method} / {seq} / dt={dt} already given by {seen[key]}{_RENAME}")
                 seen[key] = path
                 counts = data["flow_not_evaluated"].get("status_counts") or {}
-                row = flow.setdefault(method, FlowRow(method, protocol=(data.get("protocol") or {}).get("name")))
+                row = flow.setdefault(method, FlowRow(method, protocol=_protocol_label(data.get("protocol"))))
                 row.section[seq] = section
                 if data_file is not None:
                     row.data_file[seq] = str(data_file)

@@ -537,3 +537,22 @@ def test_a_method_without_a_figure_in_the_columns_has_no_egomotion_or_depth_row(
     res = Results([FlowRow("sim", {("sim_a", 1): (1.0, 2.0)})], ego[:1], deep[:1])
     assert "ARPE" not in results_tables(res) and "10 m" not in results_tables(res)  # (not a header alone)
     assert "ARPE" in results_tables(res, include_published=True)  # (the published rows' own)
+
+
+def test_a_protocol_changed_from_its_preset_is_not_tabulated_as_the_preset(tmp_path):
+    """get_protocol("standard", event_mask="none") keeps the name "standard": the tables keyed protocols by name, so
+    its figures (over every pixel, not those with events) were captioned "standard" and never refused as mixed."""
+    from eval.protocols import get_protocol
+
+    preset = json.loads(json.dumps(get_protocol("standard").to_dict()))
+    changed = json.loads(json.dumps(get_protocol("standard", event_mask="none").to_dict()))
+    write(tmp_path / "a", **dict(flow_entry("sim_a", 1, 0.6, 0.1, method="patch"), protocol=preset))
+    write(tmp_path / "b", **dict(flow_entry("sim_a", 1, 0.4, 0.1, method="net"), protocol=changed))
+    text = flow_table(load_results([tmp_path / "a"]).flow, sequences=["sim_a"])
+    assert "Protocol: standard." in text
+    assert "over the pixels with at least one event and a nonzero GT flow" in text
+    with pytest.raises(TableError, match=r"different protocols: standard \(.*a.metrics.json\), standard \(changed: "
+                                         r"event_mask='none'\) \(.*b.metrics.json\)"):
+        load_results([tmp_path / "a", tmp_path / "b"])
+    text = flow_table(load_results([tmp_path], allow_mixed_protocols=True).flow, sequences=["sim_a"])
+    assert "Protocol: standard, standard (changed: event_mask='none')." in text
