@@ -1867,7 +1867,32 @@ def _add_predict(p: argparse.ArgumentParser) -> None:
     again.add_argument("--resume", action="store_true",
                        help="continue an interrupted run (its parts in RESULT.h5.parts/) with the same checkpoint, "
                             "data and options, or keep its finished result")
+    p.add_argument("--threads", type=int, default=None, metavar="T",
+                   help="torch threads for the network (default: torch's, one per core). The network's sums run in "
+                        "another order on another thread count, so its outputs differ in their last bits between "
+                        "machines of other core counts: give the same T to reproduce a result bit for bit")
     p.add_argument("--no-progress", action="store_true", help=_NO_PROGRESS_HELP)
+
+
+@contextlib.contextmanager
+def _torch_threads(threads: int | None, option: str = "--threads"):
+    """torch's intra-op thread count set to ``threads`` for the block (None: left as it is), restored after."""
+    if threads is None:
+        yield
+        return
+    from learned.train import MAX_THREADS
+
+    if not 1 <= threads <= MAX_THREADS:
+        raise CliError(f"{option} {threads}: must be between 1 and {MAX_THREADS} (torch threads; this machine has "
+                       f"{os.cpu_count()} cores; omit it for torch's default, one per core)")
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(int(threads))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def _predict_event_file(args) -> int:
@@ -1913,6 +1938,11 @@ def _predict_event_file(args) -> int:
 
 
 def _run_predict(args) -> int:
+    with _torch_threads(args.threads):
+        return _predict_command(args)
+
+
+def _predict_command(args) -> int:
     from learned.predict import predict
     from learned.train import CheckpointError
 

@@ -273,3 +273,43 @@ def test_a_refused_override_names_its_option(tmp_path, capsys):
     rc, _, err = cli(capsys, *base, "--config", cfg)
     assert rc == 2 and "cfg.toml: TrainConfig.threads = 0: must be None" in err
     assert not (tmp_path / "run").exists()
+
+
+def test_predict_threads_gives_that_thread_counts_result_bit_for_bit(sim, tmp_path, capsys):
+    """``cmax predict --threads T``: the network runs on T torch threads whatever the process's count (which
+    is restored after), so the result is that of a run at T threads, bit for bit (at torch's default, one
+    thread per core, the flows differ in their last bits between machines of other core counts)."""
+    import torch
+
+    cfg = tmp_path / "cfg.toml"
+    cfg.write_text(TOML)
+    run = tmp_path / "run"
+    rc, _, err = cli(capsys, "train", "--data", sim["data"], "--out", run, "--config", cfg, "--threads", 1,
+                     "--no-progress")
+    assert rc == 0, err
+    before = torch.get_num_threads()
+    args = ("predict", "--checkpoint", run / "checkpoint.pt", "--data", sim["data"], "--dt", 1, "--full-sensor",
+            "--no-progress")
+    try:
+        torch.set_num_threads(3)
+        rc, _, err = cli(capsys, *args, "--out", tmp_path / "t1.h5", "--threads", 1)
+        assert rc == 0, err
+        assert torch.get_num_threads() == 3  # the process's own count again
+        want = {}
+        for threads in (1, 3):
+            torch.set_num_threads(threads)
+            rc, _, err = cli(capsys, *args, "--out", tmp_path / f"at{threads}.h5")
+            assert rc == 0, err
+            want[threads] = read_result(tmp_path / f"at{threads}.h5").flow_px_per_s
+        torch.set_num_threads(1)
+        rc, _, err = cli(capsys, *args, "--out", tmp_path / "t3.h5", "--threads", 3)
+        assert rc == 0, err
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
+    np.testing.assert_array_equal(read_result(tmp_path / "t1.h5").flow_px_per_s, want[1])
+    np.testing.assert_array_equal(read_result(tmp_path / "t3.h5").flow_px_per_s, want[3])
+    for bad in (0, 100000):
+        rc, _, err = cli(capsys, *args, "--out", tmp_path / "bad.h5", "--threads", bad)
+        assert rc == 2 and f"--threads {bad}: must be between 1 and 1024" in err
+        assert not (tmp_path / "bad.h5").exists()
