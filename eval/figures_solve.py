@@ -15,6 +15,7 @@ image's own variance favours zero flow, whose points all sit on pixel centres.
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -88,12 +89,24 @@ def pick_windows(result: SolveResult, count: int = 3) -> list[int]:
     return [int(candidates[i]) for i in picks]
 
 
-def contrast_gains(source, result: SolveResult, max_windows: int = 500) -> tuple[np.ndarray, np.ndarray]:
+def _window_flows(result: SolveResult, flow_of, what: str) -> Callable[[int], np.ndarray]:
+    """``flow_of`` (window ``k`` -> its (2, H, W) flow), else the in-memory ``result.flow_px_per_s[k]``; a
+    ValueError starting with ``what`` where there is neither or the result has no event index ranges."""
+    if (flow_of is None and result.flow_px_per_s is None) or result.event_i0 is None or result.event_i1 is None:
+        raise ValueError(f"{what} the result's flow and event index ranges (event_i0/event_i1)")
+    return (lambda k: result.flow_px_per_s[k]) if flow_of is None else flow_of
+
+
+def contrast_gains(source, result: SolveResult, max_windows: int = 500,
+                   flow_of: Callable[[int], np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(window indices, contrast ratios): per ``ok`` window, :func:`warped_event_contrast` of its own
     events at the solved flow over that at zero flow (reference time ``t0``). Windows whose zero-flow
-    image is empty are skipped; more than ``max_windows`` ok windows: that many, spread evenly."""
-    if result.flow_px_per_s is None or result.event_i0 is None or result.event_i1 is None:
-        raise ValueError("contrast gains need the result's flow and event index ranges (event_i0/event_i1)")
+    image is empty are skipped; more than ``max_windows`` ok windows: that many, spread evenly.
+
+    ``flow_of(k)`` gives window ``k``'s flow where the result was read without it (``load_flow=False``, e.g.
+    ``functools.partial(cmax.result_file.read_window_flow, path)``): only the windows used are read, one at a
+    time, instead of every window's dense flow held at once (0.72 MB each at 260 x 346)."""
+    flow_of = _window_flows(result, flow_of, "contrast gains need")
     ok = np.flatnonzero(result.ok)
     if ok.size > max_windows:
         ok = ok[np.unique(np.linspace(0, ok.size - 1, max_windows).round().astype(int))]
@@ -105,27 +118,30 @@ def contrast_gains(source, result: SolveResult, max_windows: int = 500) -> tuple
         zero = warped_event_contrast(events, None, t0, shape)
         if zero > 0:
             idx.append(int(k))
-            ratios.append(warped_event_contrast(events, result.flow_px_per_s[k], t0, shape) / zero)
+            ratios.append(warped_event_contrast(events, flow_of(int(k)), t0, shape) / zero)
     return np.array(idx, np.int64), np.array(ratios)
 
 
 def save_solve_figure(path: str | os.PathLike, source, result: SolveResult,
-                      windows: list[int] | None = None, count: int = 3) -> Path:
+                      windows: list[int] | None = None, count: int = 3,
+                      flow_of: Callable[[int], np.ndarray] | None = None) -> Path:
     """Write a PNG with, per window, the image of warped events at zero flow (top) and solved (bottom).
 
     Args:
         path: the PNG (written atomically).
         source: an event source (``events(i0, i1)``, as in :mod:`cmax.driver`) of the solved input.
-        result: the result, read with ``load_flow=True`` and holding ``event_i0``/``event_i1``.
+        result: the result, holding ``event_i0``/``event_i1`` and read with ``load_flow=True`` unless
+            ``flow_of`` is given.
         windows: window indices to show (default: :func:`pick_windows`).
+        flow_of: window ``k`` -> its (2, H, W) flow [px/s] (as :func:`contrast_gains`'s): only the windows shown
+            are read.
     """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    if result.flow_px_per_s is None or result.event_i0 is None or result.event_i1 is None:
-        raise ValueError("the figure needs the result's flow and event index ranges (event_i0/event_i1)")
+    flow_of = _window_flows(result, flow_of, "the figure needs")
     windows = pick_windows(result, count) if windows is None else [int(k) for k in windows]
     if not windows:
         raise ValueError("the result has no windows to show")
@@ -134,9 +150,10 @@ def save_solve_figure(path: str | os.PathLike, source, result: SolveResult,
     for col, k in enumerate(windows):
         events = source.events(int(result.event_i0[k]), int(result.event_i1[k]))
         t0 = float(result.t0_s[k])
+        flow = flow_of(k)
         before = warped_event_image(events, None, t0, (h, w))
-        after = warped_event_image(events, result.flow_px_per_s[k], t0, (h, w))
-        contrast = [warped_event_contrast(events, f, t0, (h, w)) for f in (None, result.flow_px_per_s[k])]
+        after = warped_event_image(events, flow, t0, (h, w))
+        contrast = [warped_event_contrast(events, f, t0, (h, w)) for f in (None, flow)]
         vmax = max(float(np.percentile(before[before > 0], 99)) if np.any(before > 0) else 1.0, 1e-9)
         rows, cols = _crop(events, (h, w))
         for row, (img, label) in enumerate(((before, "zero flow"), (after, "solved flow"))):

@@ -105,6 +105,7 @@ from cmax.result_file import (
     RELATIVE_INVERSE_DEPTH_UNIT,
     ResultFileError,
     read_result,
+    read_window_flow,
     summarize,
 )
 from cmax.stereo import DEPTH_METHODS, DEPTH_SAMPLINGS, MATCH_WINDOWS
@@ -1121,7 +1122,9 @@ def _run_solve(args) -> int:
             else:
                 print("cmax: note: no window has a linear velocity (none was solved): nothing to smooth",
                       file=sys.stderr)
-    result = read_result(report.path, load_flow=args.figure is not None)
+    # (the flows not read: --figure reads the few windows it draws, not every window's dense flow at once, 0.72 MB
+    # each at 260 x 346: 13 GB for a 10-minute sequence's frame windows)
+    result = read_result(report.path, load_flow=False)
     s = summarize(result)
     flagged = ", ".join(f"{k}: {v}" for k, v in sorted(s["status_counts"].items()))
     print(f"cmax solve: {s['windows']} windows ({report.computed} solved now, {report.reused} reused) "
@@ -1143,8 +1146,9 @@ def _run_solve(args) -> int:
         if len(result) == 0:
             print("cmax: note: no windows, no figure written", file=sys.stderr)
         else:
-            print(f"  figure -> {save_solve_figure(args.figure, source, result)}")
-            _print_contrast(source, result)
+            flow_of = partial(read_window_flow, report.path)
+            print(f"  figure -> {save_solve_figure(args.figure, source, result, flow_of=flow_of)}")
+            _print_contrast(source, result, flow_of)
     if len(result) and s["status_counts"].get("error", 0) == len(result):
         k, status = s["first_messages"]["error"]
         print(f"cmax: error: the solver failed on every window (the first, window {k}: {status}); "
@@ -1205,11 +1209,12 @@ def _spans_text(gyro, t0s, t1s) -> str:
             f"{float(np.max(t1s)):.6f} s (an IMU on another clock, or times in other units?)")
 
 
-def _print_contrast(source, result) -> None:
-    """With ``--figure``: how often the solved flow sharpens each window's own events (Gaussian IWE)."""
+def _print_contrast(source, result, flow_of) -> None:
+    """With ``--figure``: how often the solved flow sharpens each window's own events (Gaussian IWE); ``flow_of(k)``
+    reads window ``k``'s flow."""
     from eval.figures_solve import contrast_gains
 
-    idx, ratios = contrast_gains(source, result)
+    idx, ratios = contrast_gains(source, result, flow_of=flow_of)
     if not idx.size:
         return
     n_ok = int(np.count_nonzero(result.ok))

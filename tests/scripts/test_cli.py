@@ -270,6 +270,47 @@ def test_closed_pipe_stops_quietly(tmp_path):
     assert done.stderr == ""
 
 
+def test_solve_figure_reads_only_the_windows_it_draws(tmp_path, capsys, monkeypatch):
+    """``--figure`` read the whole result's dense flow into memory (``read_result(load_flow=True)``: 0.72 MB a window
+    at 260 x 346, 13 GB for the frame windows of a 10-minute MVSEC sequence) to draw three windows and the contrast
+    of at most 500; it reads each window it uses, one at a time, and prints what the in-memory flow gave."""
+    import scripts.cli as cli
+    from cmax.driver import InMemorySource
+    from cmax.events import load_event_file
+    from eval.figures_solve import contrast_gains
+
+    npz = _npz(tmp_path)
+    out, fig = tmp_path / "r.h5", tmp_path / "fig.png"
+    flags, reads = [], []
+
+    def read_result(path, load_flow=True, extras=None):
+        flags.append(load_flow)
+        return cli_read_result(path, load_flow=load_flow, extras=extras)
+
+    def read_window_flow(path, k):
+        reads.append(int(k))
+        return cli_read_window_flow(path, k)
+
+    from cmax.result_file import read_window_flow as cli_read_window_flow
+
+    cli_read_result = cli.read_result
+    monkeypatch.setattr(cli, "read_result", read_result)
+    monkeypatch.setattr(cli, "read_window_flow", read_window_flow, raising=False)
+    rc, stdout, err = _run(capsys, npz, "--out", out, "--window-ms", 10, "--figure", fig)
+    assert rc == 0, err
+    assert flags and not any(flags), flags  # no whole-result flow read
+    assert fig.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    full = read_result(out)  # (the in-memory flow, for the expected numbers)
+    ok = np.flatnonzero(full.ok)
+    assert len(full) == 9 and ok.size >= 3
+    # each window read once per use: the three drawn, then every ok window's contrast (here fewer than 500)
+    assert len(reads) == 3 + ok.size and sorted(set(reads[3:])) == ok.tolist(), reads
+    idx, ratios = contrast_gains(InMemorySource(load_event_file(npz, (H, W))), full)
+    line = (f"sharper (Gaussian IWE contrast, 1 px, up) on {int(np.count_nonzero(ratios > 1.0))} of {idx.size} ok "
+            f"windows: median x{np.median(ratios):.3f}, min x{ratios.min():.3f}")
+    assert line in stdout, stdout
+
+
 def test_solve_npz_by_time_with_figure(tmp_path, capsys):
     npz = _npz(tmp_path)
     out, fig = tmp_path / "r.h5", tmp_path / "fig.png"
