@@ -27,10 +27,12 @@ The events are read and written a chunk at a time, each output file atomically (
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import h5py
 import numpy as np
+from tqdm import tqdm
 
 from cmax.atomic import atomic_path, write_text_atomic
 from cmax.dsec import SENSOR_SIZE_ATTR
@@ -49,9 +51,15 @@ class ExportError(ValueError):
     """A sequence that cannot be written in the layout asked for (the message says why)."""
 
 
-def _chunks(data: MvsecData):
-    for i0 in range(0, data.num_events, _CHUNK):
-        yield data.events(i0, min(i0 + _CHUNK, data.num_events))
+def _chunks(data: MvsecData, progress: bool = False, desc: str = "cmax convert"):
+    """The events of ``data`` in chunks of :data:`_CHUNK`; ``progress``: a bar on stderr counting the events (a
+    sequence of hundreds of millions of events takes minutes to write, text most of all)."""
+    with tqdm(total=data.num_events, disable=not progress, desc=desc, unit="ev", unit_scale=True, file=sys.stderr,
+              dynamic_ncols=True) as bar:
+        for i0 in range(0, data.num_events, _CHUNK):
+            ev = data.events(i0, min(i0 + _CHUNK, data.num_events))
+            yield ev
+            bar.update(len(ev))
 
 
 def _integer_pixels(ev, path) -> None:
@@ -59,9 +67,10 @@ def _integer_pixels(ev, path) -> None:
         raise ExportError(f"{path}: events off integer pixels (rectified?): these layouts hold raw sensor pixels")
 
 
-def export_ecd(data_path, out_dir, gt_path=None, calib=None, camera: str = "left") -> list[Path]:
+def export_ecd(data_path, out_dir, gt_path=None, calib=None, camera: str = "left",
+               progress: bool = False) -> list[Path]:
     """The camera's events (and calibration, IMU, GT poses where given / present) as an Event Camera Dataset
-    folder ``out_dir`` (module docstring). Returns the files written."""
+    folder ``out_dir`` (module docstring). Returns the files written. ``progress``: a bar of the events written."""
     from cmax.events import EventsError
 
     out = Path(out_dir)
@@ -76,7 +85,7 @@ def export_ecd(data_path, out_dir, gt_path=None, calib=None, camera: str = "left
         out.mkdir(parents=True, exist_ok=True)  # (the file and its camera opened first: a refusal leaves no folder)
         with atomic_path(out / "events.txt") as tmp, open(tmp, "w", encoding="utf-8") as fh:
             try:
-                for ev in _chunks(data):
+                for ev in _chunks(data, progress, "cmax convert events.txt"):
                     _integer_pixels(ev, data_path)
                     rows = np.column_stack([ev.t, ev.x, ev.y, (ev.p > 0)])
                     np.savetxt(fh, rows, fmt=("%.9f", "%d", "%d", "%d"))
@@ -140,8 +149,9 @@ def _tum_rows(gt_path) -> np.ndarray:
     return np.column_stack([ts[finite], poses[finite, :3, 3], q])
 
 
-def export_dsec(data_path, out_path, camera: str = "left") -> Path:
-    """The camera's events as a DSEC ``events.h5`` at ``out_path`` (module docstring)."""
+def export_dsec(data_path, out_path, camera: str = "left", progress: bool = False) -> Path:
+    """The camera's events as a DSEC ``events.h5`` at ``out_path`` (module docstring); ``progress``: a bar of the
+    events written."""
     out = Path(out_path)
     with MvsecData(data_path, camera) as data:
         n = data.num_events
@@ -161,7 +171,7 @@ def export_dsec(data_path, out_path, camera: str = "left") -> Path:
             ms = np.arange(0, span_us // 1000 + 1, dtype=np.int64) * 1000
             index = np.zeros(ms.shape, np.int64)
             i0 = 0
-            for ev in _chunks(data):
+            for ev in _chunks(data, progress, "cmax convert events.h5"):
                 _integer_pixels(ev, data_path)
                 t_us = np.round(ev.t * 1e6).astype(np.int64) - t_first
                 i1 = i0 + len(ev)
@@ -236,9 +246,10 @@ def _check_flow_gt(gt_path, sensor_size) -> None:
         raise ExportError(f"--gt: {exc}") from exc
 
 
-def export_dsec_flow_gt(gt_path, out_dir, sensor_size) -> list[Path]:
+def export_dsec_flow_gt(gt_path, out_dir, sensor_size, progress: bool = False) -> list[Path]:
     """The GT file's ``flow_dist`` as DSEC's optical-flow GT in ``out_dir`` (``forward/NNNNNN.png`` and
-    ``forward_timestamps.txt``: module docstring); each file atomic, the timestamps last."""
+    ``forward_timestamps.txt``: module docstring); each file atomic, the timestamps last. ``progress``: a bar of the
+    PNGs written."""
     from eval.dsec_flow import write_flow_png
     from eval.mvsec_gt import MvsecGT
 
@@ -247,7 +258,8 @@ def export_dsec_flow_gt(gt_path, out_dir, sensor_size) -> list[Path]:
         ts = _flow_gt_times(gt, gt_path, sensor_size)
         (out / "forward").mkdir(parents=True, exist_ok=True)
         written, lines = [], ["# from_timestamp_us, to_timestamp_us"]
-        for i in range(ts.shape[0] - 1):  # (the last flow ends at a time the file does not hold)
+        for i in tqdm(range(ts.shape[0] - 1), disable=not progress, desc="cmax convert flow PNGs", unit="png",
+                      file=sys.stderr, dynamic_ncols=True):  # (the last flow ends at a time the file does not hold)
             flow = gt.flow_dist(i)
             written.append(write_flow_png(out / "forward" / f"{i:06d}.png", flow, np.any(flow != 0, axis=0)))
             lines.append(f"{round(float(ts[i]) * 1e6)}, {round(float(ts[i + 1]) * 1e6)}")
@@ -257,14 +269,15 @@ def export_dsec_flow_gt(gt_path, out_dir, sensor_size) -> list[Path]:
     return written
 
 
-def convert(data_path, fmt: str, out, gt_path=None, calib=None, camera: str = "left") -> list[Path]:
+def convert(data_path, fmt: str, out, gt_path=None, calib=None, camera: str = "left",
+            progress: bool = False) -> list[Path]:
     """``cmax convert``'s work: :func:`export_ecd` (``out`` a folder) or :func:`export_dsec` (``out`` the
     ``events.h5``, or a folder to hold one; with ``calib`` its ``rectify_map.h5``, with ``gt_path`` the ``flow``
-    folder beside it: module docstring)."""
+    folder beside it: module docstring). ``progress``: bars on stderr of the events and the flow PNGs written."""
     if fmt not in EXPORT_FORMATS:
         raise ExportError(f"unknown layout {fmt!r}; one of {EXPORT_FORMATS}")
     if fmt == "ecd":
-        return export_ecd(data_path, out, gt_path, calib, camera)
+        return export_ecd(data_path, out, gt_path, calib, camera, progress)
     out = Path(out)
     events = out / "events.h5" if out.suffix.lower() not in (".h5", ".hdf5") else out
     maps = None
@@ -283,10 +296,10 @@ def convert(data_path, fmt: str, out, gt_path=None, calib=None, camera: str = "l
                               "only for cameras without distortion (the simulator's pinhole)")
         if gt_path is not None:
             _check_flow_gt(gt_path, size)
-    written = [export_dsec(data_path, events, camera)]
+    written = [export_dsec(data_path, events, camera, progress)]
     if maps is not None:
         written.append(export_rectify_map(maps[0], maps[1], events.parent / "rectify_map.h5"))
     if gt_path is not None:
-        written += export_dsec_flow_gt(gt_path, events.parent / "flow", size)
+        written += export_dsec_flow_gt(gt_path, events.parent / "flow", size, progress)
     return written
 

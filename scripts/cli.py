@@ -2297,6 +2297,7 @@ def _add_convert(p: argparse.ArgumentParser) -> None:
                         "rectification maps become rectify_map.h5 beside the events.h5")
     p.add_argument("--camera", choices=("left", "right"), default="left", help="the camera written (default left)")
     p.add_argument("--overwrite", action="store_true", help="replace files there already")
+    p.add_argument("--no-progress", action="store_true", help=_NO_PROGRESS_HELP)
 
 
 def _run_convert(args) -> int:
@@ -2319,7 +2320,8 @@ def _run_convert(args) -> int:
             targets.append(targets[0].parent / "flow")
     _refuse_existing(targets, args.overwrite, "convert")
     try:
-        written = convert(args.data, args.to, out, gt_path=args.gt, calib=args.calib, camera=args.camera)
+        written = convert(args.data, args.to, out, gt_path=args.gt, calib=args.calib, camera=args.camera,
+                          progress=not args.no_progress)
     except ExportError as exc:
         raise CliError(str(exc)) from exc
     pngs = [p for p in written if p.suffix == ".png"]  # (DSEC's flow GT: one per GT frame)

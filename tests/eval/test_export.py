@@ -221,3 +221,22 @@ def test_dsec_flow_gt_checked_before_anything_is_written(sim, tmp_path, capsys):
         err = capsys.readouterr().err
         assert rc == 2 and message in err and gt.name in err, err
         assert not out.parent.exists()
+
+
+@pytest.mark.parametrize("fmt", ["ecd", "dsec"])
+def test_convert_shows_its_progress(sim, tmp_path, monkeypatch, capsys, fmt):
+    """A long sequence takes minutes to convert (100 M events: 73 s to events.h5, text about 5 times as long) and
+    ``cmax convert`` said nothing until it was done: a bar counts the events written (drawn where stderr is a
+    terminal or ``CMAX_PROGRESS=1``, off with ``--no-progress``)."""
+    monkeypatch.setattr(export, "_CHUNK", 777)
+    monkeypatch.setenv("CMAX_PROGRESS", "1")
+    with MvsecData(sim["data"]) as d:
+        n = d.num_events
+    assert n > 2 * 777
+    out = tmp_path / "a"
+    assert main(["convert", str(sim["data"]), "--to", fmt, "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    name = "events.txt" if fmt == "ecd" else "events.h5"
+    assert f"cmax convert {name}" in err and "100%" in err, err
+    assert main(["convert", str(sim["data"]), "--to", fmt, "--out", str(tmp_path / "b"), "--no-progress"]) == 0
+    assert "cmax convert" not in capsys.readouterr().err
