@@ -65,6 +65,7 @@ __all__ = [
     "ResultFileError",
     "ResultWriter",
     "SolveResult",
+    "WindowArray",
     "WindowRecord",
     "positive_whole",
     "read_result",
@@ -467,13 +468,56 @@ def _open(path: Path) -> h5py.File:
     return f
 
 
-def read_result(path: str | os.PathLike, load_flow: bool = True, extras=None) -> SolveResult:
+class WindowArray:
+    """A per-window extra array of a result file left on the disk (:func:`read_result`'s ``lazy_extras``):
+    ``shape``, ``dtype``, ``ndim`` and ``len()`` are the dataset's, and ``array[k]`` (an integer window index)
+    reads window ``k`` alone, in the stored dtype. A dense map per window (the egomotion solvers' (K, H, W)
+    ``inverse_depth``, 0.36 MB a window at 260 x 346) is then read one window at a time instead of the whole
+    sequence's at once."""
+
+    def __init__(self, path: str | os.PathLike, key: str, shape: tuple, dtype) -> None:
+        self.path, self.key = Path(path), str(key)
+        self.shape, self.dtype = tuple(int(s) for s in shape), np.dtype(dtype)
+
+    @property
+    def ndim(self) -> int:
+        return len(self.shape)
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, k) -> np.ndarray:
+        if isinstance(k, (bool, np.bool_)) or not isinstance(k, (int, np.integer)):
+            raise TypeError(f"{self.path}: {self.key}: a WindowArray is read one window at a time (an integer "
+                            f"index), got {k!r}")
+        k = int(k)
+        if not -self.shape[0] <= k < self.shape[0]:
+            raise IndexError(f"{self.path}: {self.key}: window {k} outside [0, {self.shape[0]})")
+        try:
+            with _open(self.path) as f:
+                ds = f.get(self.key)
+                if not isinstance(ds, h5py.Dataset) or ds.shape != self.shape:
+                    raise ResultFileError(f"{self.path}: {self.key}: missing or of another shape than when the file "
+                                          f"was read, {self.shape} (the file was replaced?)")
+                return np.asarray(ds[k])
+        except OSError as exc:
+            raise ResultFileError(f"{self.path}: {self.key}: cannot read window {k} ({exc})") from exc
+
+    def __repr__(self) -> str:
+        return f"WindowArray({str(self.path)!r}, {self.key!r}, shape={self.shape}, dtype={self.dtype})"
+
+
+def read_result(path: str | os.PathLike, load_flow: bool = True, extras=None,
+                lazy_extras: bool = False) -> SolveResult:
     """Read and check a result file.
 
     Args:
         load_flow: also read ``flow_px_per_s`` (K, 2, H, W) into memory (else it is None; see
             :func:`read_window_flow`).
         extras: names of the extra arrays to read (those the file has); default None: all of them.
+        lazy_extras: extras of two or more dimensions per window (``(K, H, W)`` and the like: the egomotion
+            solvers' dense inverse depth) are :class:`WindowArray` objects, read one window at a time, instead
+            of arrays in memory (whose size grows with the sequence: 0.36 MB a window for a 260 x 346 map).
 
     Raises:
         ResultFileError: not a readable HDF5 file, a ``format_version`` newer than :data:`FORMAT_VERSION` (or
@@ -537,7 +581,8 @@ def read_result(path: str | os.PathLike, load_flow: bool = True, extras=None) ->
                 if obj.ndim < 1 or obj.shape[0] != k:
                     raise ResultFileError(f"{path}: extra array {name} has shape {obj.shape}, expected "
                                           f"first dimension {k}")
-                extras[name] = np.asarray(obj[()])
+                extras[name] = (WindowArray(path, name, obj.shape, obj.dtype) if lazy_extras and obj.ndim >= 3
+                                else np.asarray(obj[()]))
             try:
                 flow = np.asarray(flow_ds[()], dtype=np.float32) if load_flow else None
             except OSError as exc:

@@ -357,7 +357,9 @@ class _Inputs:
         except MvsecGTError as exc:
             raise EvaluationError(str(exc)) from exc
         try:
-            self.pred = read_result(self.pred_path, load_flow=False)
+            # (the dense per-window maps, inverse_depth / depth_m, read as each window is scored: held whole they
+            # grew with the sequence, 0.36 MB a window, gigabytes for a long MVSEC sequence's frame windows)
+            self.pred = read_result(self.pred_path, load_flow=False, lazy_extras=True)
         except ResultFileError as exc:
             raise EvaluationError(str(exc)) from exc
 

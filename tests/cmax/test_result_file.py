@@ -15,6 +15,7 @@ from cmax.result_file import (
     ResultFileError,
     ResultWriter,
     SolveResult,
+    WindowArray,
     WindowRecord,
     read_result,
     read_window_array,
@@ -441,3 +442,30 @@ def test_empty_result_round_trip(tmp_path):
     assert len(back) == 0 and back.sensor_size == (H, W)
     assert np.isnan(summarize(back)["mean_loss_reduction"])
     assert os.listdir(tmp_path) == ["e.h5"]
+
+
+def test_lazy_extras_leave_the_per_window_maps_on_the_disk(tmp_path):
+    """``lazy_extras``: extras of two or more dimensions per window are :class:`WindowArray` objects, each index
+    reading that one window (in the stored dtype); the others are the arrays ``read_result`` always gave."""
+    depth = np.arange(K * H * W, dtype=np.float32).reshape(K, H, W)
+    res = dataclasses.replace(_result(), extras={**_result().extras, "inverse_depth": depth})
+    path = write_result(tmp_path / "r.h5", res)
+    lazy = read_result(path, load_flow=False, lazy_extras=True)
+    whole = read_result(path, load_flow=False)
+    for name in ("patch_flow_px_per_s", "inverse_depth"):
+        arr = lazy.extras[name]
+        assert isinstance(arr, WindowArray) and arr.shape == whole.extras[name].shape and len(arr) == K
+        assert arr.dtype == whole.extras[name].dtype and arr.ndim == whole.extras[name].ndim
+        for k in (0, 2, -1, np.int64(3)):
+            got = arr[k]
+            assert got.dtype == whole.extras[name].dtype
+            np.testing.assert_array_equal(got, whole.extras[name][k])
+    for name in ("angular_velocity_rad_per_s", "evaluations"):
+        assert isinstance(lazy.extras[name], np.ndarray)
+        np.testing.assert_array_equal(lazy.extras[name], whole.extras[name])
+    arr = lazy.extras["inverse_depth"]
+    with pytest.raises(IndexError, match=r"inverse_depth: window 4 outside \[0, 4\)"):
+        arr[K]
+    for index in (slice(0, 2), [0, 1], 1.0, True):  # (one window a read: no slice of the whole)
+        with pytest.raises(TypeError, match="one window at a time"):
+            arr[index]

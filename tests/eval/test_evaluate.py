@@ -1069,6 +1069,38 @@ def test_depth_hook(seq, tmp_path):
         assert (tmp_path / "out3" / rel).read_bytes()[:8] == PNG
 
 
+def test_dense_depth_maps_are_read_a_window_at_a_time(seq, tmp_path, monkeypatch):
+    """The evaluation read a result's extras whole, the egomotion solvers' dense (K, H, W) inverse depth included:
+    0.36 MB a window at 260 x 346, held for the whole run (2,169 windows of an indoor_flying-length file: 1.05 GB
+    peak against 0.28 GB for its flow alone; a 10-minute sequence's frame windows: 6.7 GB). Each window's map is
+    now read as it is scored (no read of more than one window), and the scores are those of the whole array."""
+    import h5py
+
+    k = 16
+    inv = (0.2 + 0.01 * np.arange(k, dtype=np.float32))[:, None, None] * np.ones((k, H, W), np.float32)
+    pred = make_pred(tmp_path / "i.h5", seq["data"], 1, lambda k, t0, t1: V, extras={"inverse_depth": inv},
+                     attrs={"method": "toy", "inverse_depth_unit": "1/m"})
+    reads = []
+    getitem = h5py.Dataset.__getitem__
+
+    def counted(self, args, *rest, **kw):
+        out = getitem(self, args, *rest, **kw)
+        if self.name == "/inverse_depth":
+            reads.append(np.shape(out))
+        return out
+
+    monkeypatch.setattr(h5py.Dataset, "__getitem__", counted)
+    m = run(seq, pred, tmp_path / "lazy", figures=2)
+    assert reads and all(shape == (H, W) for shape in reads), reads  # one window a read, never the whole array
+    monkeypatch.setattr(h5py.Dataset, "__getitem__", getitem)
+    whole = ev_mod.read_result
+
+    monkeypatch.setattr(ev_mod, "read_result", lambda *a, **kw: whole(*a, **{**kw, "lazy_extras": False}))
+    ref = run(seq, pred, tmp_path / "whole", figures=2)
+    assert m["depth"] == ref["depth"] and m["depth"]["10"] > 0, (m["depth"], ref["depth"])
+    assert m["figures"] == ref["figures"]
+
+
 def test_a_depth_threshold_without_scored_pixels_tabulates_as_a_dash(tmp_path):
     """GT depth beyond every threshold: the depth entry holds nulls (NaN), which cmax tables shows as "-"
     (it refused the metrics.json cmax evaluate had written, as a bad field)."""
