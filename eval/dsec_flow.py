@@ -220,7 +220,7 @@ def evaluate_dsec_flow(pred_path: str | os.PathLike, gt: str | os.PathLike, out:
     ``window_KKKKK.png``; listed as ``"figures"``). ``sequence``: the name ``cmax tables`` shows (default: the
     GT's sequence folder, :func:`sequence_of_flow_gt`); ``method`` is the result's."""
     files, spans = find_flow_gt(gt)
-    pred = read_result(pred_path, load_flow=False)
+    pred = read_result(pred_path, load_flow=False, lazy_extras=True)
     _rectified_result(pred, pred_path)
     _cropped_result(pred, pred_path)
     index = _result_windows(pred)
@@ -310,7 +310,7 @@ def write_submission(pred_path: str | os.PathLike, windows: str | os.PathLike, o
         i = int(np.flatnonzero(spans.file_index == spans.file_index[j])[0])
         raise DsecFlowError(f"{windows}: line {spans.lines[j]} repeats file_index {int(spans.file_index[j])} of line "
                             f"{spans.lines[i]}: each window is written to its own <file_index>.png")
-    pred = read_result(pred_path, load_flow=False)
+    pred = read_result(pred_path, load_flow=False, lazy_extras=True)
     _rectified_result(pred, pred_path)
     _cropped_result(pred, pred_path)
     index = _result_windows(pred)

@@ -57,7 +57,7 @@ def evaluate_poses(pred_path: str | os.PathLike, poses_path: str | os.PathLike,
     egomotion method's: ``angular_velocity_rad_per_s``) against the TUM-format camera poses ``poses_path``;
     written as JSON to ``out`` (atomically) when given. Returns ``{"pred", "poses", "n_windows_ok",
     "rotation" | "egomotion": {...}, "per_window": {k: ...}}``."""
-    pred = read_result(pred_path, load_flow=False)
+    pred = read_result(pred_path, load_flow=False, lazy_extras=True)  # (the (K, 3) velocities in memory only)
     w = pred.extras.get("angular_velocity_rad_per_s")
     if w is None:
         raise EvaluationError(f"{pred_path}: no angular_velocity_rad_per_s (a patch-flow result has no egomotion; "

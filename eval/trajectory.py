@@ -66,7 +66,7 @@ def trajectory_from_result(result_path: str | os.PathLike, gt_path: str | os.Pat
     if scale not in _SCALES:
         raise ValueError(f"scale must be one of {_SCALES}, got {scale!r}")
     check_names = flag("check_names", check_names, ValueError)  # (the string "no" checked them, "" did not)
-    res = read_result(result_path, load_flow=False)
+    res = read_result(result_path, load_flow=False, lazy_extras=True)  # (the (K, 3) velocities in memory only)
     problem = sequence_name_mismatch({"GT": gt_path}, res.attrs, "cmax trajectory --no-name-check") \
         if check_names else None
     if problem:

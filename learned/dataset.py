@@ -367,7 +367,7 @@ def _check_teacher(tpath: Path, data_path: Path, num_events: int, count: int, si
     not (None: not checked)."""
     command = f"cmax solve {data_path}{solve_options} --window-events {num_events}"
     try:
-        r = read_result(tpath, load_flow=False)
+        r = read_result(tpath, load_flow=False, extras=())  # (its settings and windows: no extra is read)
     except (OSError, ValueError) as exc:
         raise ValueError(f"{owner}: teacher file {tpath}: {exc}") from exc
     a = r.attrs

@@ -174,7 +174,7 @@ def _check_teacher_depth(tpath: Path, data_path: Path,
     teacher (``ok``), and, where the file holds the motion, the (K, 6) angular [rad/s] and linear [m/s]
     velocities of its windows (else None)."""
     try:
-        r = read_result(tpath, load_flow=False)
+        r = read_result(tpath, load_flow=False, lazy_extras=True)  # (its depth maps read per sample)
     except ResultFileError as exc:
         raise ValueError(f"StereoEventWindowDataset: teacher file {tpath}: {exc}") from exc
     extras = r.extras

@@ -1124,7 +1124,7 @@ def _run_solve(args) -> int:
                       file=sys.stderr)
     # (the flows not read: --figure reads the few windows it draws, not every window's dense flow at once, 0.72 MB
     # each at 260 x 346: 13 GB for a 10-minute sequence's frame windows)
-    result = read_result(report.path, load_flow=False)
+    result = read_result(report.path, load_flow=False, extras=("patch_flow_px_per_s",))  # (nor the dense extras)
     s = summarize(result)
     flagged = ", ".join(f"{k}: {v}" for k, v in sorted(s["status_counts"].items()))
     print(f"cmax solve: {s['windows']} windows ({report.computed} solved now, {report.reused} reused) "

@@ -250,7 +250,7 @@ def _mvsec_gt(path: Path, f: h5py.File) -> dict:
 def _result(path: Path) -> dict:
     from cmax.result_file import read_result, summarize
 
-    r = read_result(path, load_flow=False)
+    r = read_result(path, load_flow=False, lazy_extras=True)  # (the shapes of the per-window maps only)
     s = summarize(r)
     out = {"kind": "result", "method": r.attrs.get("method"), "windows": len(r),
            "sensor_size": list(r.sensor_size), "ok": s["ok"], "flagged": s["status_counts"],

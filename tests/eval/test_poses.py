@@ -224,3 +224,32 @@ def test_a_rectification_matrix_written_to_five_decimals_turns_the_result(tmp_pa
     with pytest.warns(UserWarning, match="its calibration cannot be read"):
         m = evaluate_poses(scaled, gt_txt)
     assert 0.1 < m["egomotion"]["arpe_deg"] < 0.95
+
+
+def test_evaluate_poses_reads_no_dense_depth_map_of_the_result(tmp_path, monkeypatch):
+    """``cmax evaluate-poses`` needs the (K, 3) velocities; the result's dense (K, H, W) inverse depth was read
+    whole too (0.36 MB a window at 260 x 346: gigabytes for a long sequence). It is not read now."""
+    import h5py
+
+    ts = 100.0 + 0.05 * np.arange(6)
+    gt_txt = tmp_path / "groundtruth.txt"
+    _write_tum(gt_txt, ts, np.tile(np.eye(4), (6, 1, 1)))
+    k = 5
+    pred = tmp_path / "p.h5"
+    write_result(pred, SolveResult(ts[:-1], ts[1:], np.zeros((k, 2, 3, 4), np.float32), np.ones(k), np.full(k, 0.5),
+                                   np.zeros(k), np.zeros(k, np.int64), np.full(k, 100, np.int64), ("ok",) * k,
+                                   (3, 4), extras={"angular_velocity_rad_per_s": np.zeros((k, 3)),
+                                                   "linear_velocity": np.tile([1.0, 0, 0], (k, 1)),
+                                                   "inverse_depth": np.full((k, 3, 4), 0.2, np.float32)},
+                                   attrs={"method": "egomotion"}))
+    reads = []
+    getitem = h5py.Dataset.__getitem__
+
+    def counted(self, args, *rest, **kw):
+        reads.append(self.name)
+        return getitem(self, args, *rest, **kw)
+
+    monkeypatch.setattr(h5py.Dataset, "__getitem__", counted)
+    m = evaluate_poses(pred, gt_txt)
+    assert m["n_windows_ok"] == k and "/angular_velocity_rad_per_s" in reads
+    assert "/inverse_depth" not in reads, reads

@@ -54,6 +54,34 @@ def test_events_data_gt_result_and_evaluation(files, capsys):
     assert rc == rc2 == 0 and by_file.replace(str(files["eval"] / "metrics.json"), str(files["eval"])) == by_folder
 
 
+def test_a_result_s_dense_per_window_maps_are_not_read(files, tmp_path, capsys, monkeypatch):
+    """``cmax info`` of an egomotion result read its dense (K, H, W) inverse depth whole to print its shape: 0.93 GB
+    peak for 2,169 windows at 260 x 346 (a 10-minute sequence's frame windows: 6.7 GB). The shape is printed as
+    before, the map not read."""
+    k = 16
+    pred = make_pred(tmp_path / "d.h5", files["data"], 1, lambda k, t0, t1: V,
+                     extras={"inverse_depth": np.full((k, *files_size(files)), 0.25, np.float32),
+                             "angular_velocity_rad_per_s": np.zeros((k, 3))})
+    reads = []
+    getitem = h5py.Dataset.__getitem__
+
+    def counted(self, args, *rest, **kw):
+        reads.append(self.name)
+        return getitem(self, args, *rest, **kw)
+
+    monkeypatch.setattr(h5py.Dataset, "__getitem__", counted)
+    rc, out, err = cli(capsys, pred, "--json")
+    assert rc == 0, err
+    extras = json.loads(out)["extras"]
+    assert extras["inverse_depth"] == [k, *files_size(files)] and extras["angular_velocity_rad_per_s"] == [k, 3]
+    assert "/status" in reads and "/inverse_depth" not in reads, reads
+
+
+def files_size(files) -> tuple[int, int]:
+    with h5py.File(files["data"]) as f:
+        return tuple(int(s) for s in f["davis/left/image_raw"].shape[1:])
+
+
 def test_counts_of_one_are_singular(tmp_path, capsys):
     """cmax info printed "1 events", "1 windows", "1 channel(s)": a count of one takes the singular."""
     one = tmp_path / "one.npz"
