@@ -659,8 +659,8 @@ def _check_space(parts: Path, n: int, total: int, sensor_size) -> None:
 
 
 def _finish(out: Path, parts: Path, windows: list[Window], sensor_size, attrs: dict, keep_parts: bool,
-            extra_specs: dict | None = None) -> None:
-    _assemble(out, parts, windows, sensor_size, attrs, extra_specs)
+            extra_specs: dict | None = None, progress: bool = False, desc: str = "cmax") -> None:
+    _assemble(out, parts, windows, sensor_size, attrs, extra_specs, progress, desc)
     if not keep_parts:
         shutil.rmtree(parts, ignore_errors=True)
 
@@ -770,7 +770,7 @@ def run_windows(solver: Callable, source: EventSource, windows, out: str | os.Pa
             finally:
                 executor.shutdown(wait=True, cancel_futures=True)
 
-        _finish(out, parts, windows, sensor_size, attrs, keep_parts)
+        _finish(out, parts, windows, sensor_size, attrs, keep_parts, progress=progress, desc="cmax solve")
         return RunReport(out, len(windows), len(todo), len(done_ks), time.perf_counter() - start)
 
 
@@ -816,14 +816,16 @@ def run_records(record_of: Callable[[int, Window], WindowRecord], windows, out: 
                 _write_part(parts, k, record)
                 bar.update(1)
                 interrupts.check()
-        _finish(out, parts, windows, sensor_size, attrs, keep_parts, extra_specs)
+        _finish(out, parts, windows, sensor_size, attrs, keep_parts, extra_specs, progress, desc)
         return RunReport(out, len(windows), len(todo), len(done_ks), time.perf_counter() - start)
 
 
 def _assemble(out: Path, parts: Path, windows: list[Window], sensor_size, attrs: dict,
-              extra_specs: dict | None = None) -> None:
+              extra_specs: dict | None = None, progress: bool = False, desc: str = "cmax") -> None:
     """The result file from the parts; the extra arrays as ``extra_specs`` declares them (``{name: (shape,
-    dtype)}``), else as the parts hold them (their shapes must agree, dtypes are promoted)."""
+    dtype)}``), else as the parts hold them (their shapes must agree, dtypes are promoted). ``progress``: a bar
+    (``desc``, "writing the result") of the windows written: about 10 ms a window at 260 x 346, minutes for the
+    frame windows of a long sequence, after the run's own bar has reached its end."""
     specs: dict = {}
     for k in range(len(windows) if extra_specs is None else 0):
         with np.load(_part_path(parts, k), allow_pickle=False) as z:
@@ -837,6 +839,9 @@ def _assemble(out: Path, parts: Path, windows: list[Window], sensor_size, attrs:
                                           f"in window {k} but {specs[name][0]} before; parts kept in {parts}")
                     else:
                         specs[name] = (arr.shape, np.result_type(specs[name][1], arr.dtype))
-    with ResultWriter(out, len(windows), sensor_size, attrs, specs if extra_specs is None else extra_specs) as writer:
+    with ResultWriter(out, len(windows), sensor_size, attrs, specs if extra_specs is None else extra_specs) as writer, \
+            tqdm(total=len(windows), disable=not progress, desc=f"{desc}: writing the result", unit="window",
+                 file=sys.stderr, dynamic_ncols=True) as bar:
         for k in range(len(windows)):
             writer.write(k, _read_part(_part_path(parts, k)))
+            bar.update(1)

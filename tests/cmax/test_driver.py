@@ -171,6 +171,30 @@ def test_run_serial_stores_what_the_solver_saw(tmp_path):
         assert r.seconds[k] == 0.25
 
 
+def test_writing_the_result_shows_its_progress(tmp_path, capsys):
+    """After the last window the parts are assembled into the result (about 10 ms a window at 260 x 346: minutes
+    for a long sequence's frame windows) with the run's bar already at its end and nothing else said: a bar of
+    its own counts the windows written (none without ``progress``)."""
+    from cmax.driver import run_records
+
+    ev = _events()
+    windows = windows_by_time(ev, 0.02)
+    run_windows(fake_solver, InMemorySource(ev), windows, tmp_path / "r.h5", progress=True, attrs={"method": "fake"})
+    err = capsys.readouterr().err
+    assert re.search(rf"cmax solve: writing the result: 100%.*{len(windows)}/{len(windows)}", err), err
+    first = run_windows(fake_solver, InMemorySource(ev), windows, tmp_path / "q.h5", progress=False)
+    assert "writing the result" not in capsys.readouterr().err
+    rec = read_result(first.path)
+
+    def record_of(k, w):
+        from cmax.result_file import WindowRecord
+
+        return WindowRecord(w.t0_s, w.t1_s, rec.flow_px_per_s[k], 1.0, 1.0, 0.0, 0, w.e1 - w.e0, "ok", w.e0, w.e1)
+
+    run_records(record_of, windows, tmp_path / "p.h5", SIZE, desc="cmax predict", progress=True)
+    assert re.search(r"cmax predict: writing the result: 100%", capsys.readouterr().err)
+
+
 def test_parallel_equals_serial(tmp_path):
     ev = _events()
     windows = windows_by_time(ev, 0.025)
