@@ -25,13 +25,13 @@ import numpy as np
 from cmax.atomic import write_text_atomic
 from cmax.camera import PinholeCamera
 from cmax.motion_models import DenseRigidBasis
-from cmax.result_file import SolveResult, positive_whole
+from cmax.result_file import ResultWriter, SolveResult, WindowRecord, positive_whole
 
 from .metrics import relative_pose
 from .mvsec_gt import MvsecGT, MvsecGTError
 
 __all__ = ["TrainingStatistics", "egodepth_baseline", "load_training_statistics", "save_training_statistics",
-           "training_statistics", "training_statistics_json"]
+           "training_statistics", "training_statistics_json", "write_egodepth_baseline"]
 
 
 @dataclass(frozen=True)
@@ -155,21 +155,13 @@ def load_training_statistics(path) -> TrainingStatistics:
     return TrainingStatistics(depth, vel, values["n_depth_pixels"], values["n_pose_pairs"])
 
 
-def egodepth_baseline(like: SolveResult, stats: TrainingStatistics, camera: PinholeCamera) -> SolveResult:
-    """The constant-depth, zero-rotation / mean-translation baseline on the windows of ``like`` (see the
-    module docstring); windows that are not ``ok`` in ``like`` keep their status and get NaN motion."""
+def _baseline_of(like: SolveResult, stats: TrainingStatistics, camera: PinholeCamera) -> tuple:
+    """(flow (2, H, W) float32 of the mean motion, mean velocity (3,), the baseline's attrs) on ``like``'s sensor
+    (a :class:`cmax.camera.CameraError` where the camera is of another size)."""
     h, w = like.sensor_size
     camera.check_sensor_size((h, w))
-    k = len(like)
-    ok = like.ok
     v = np.asarray(stats.mean_velocity_m_per_s, np.float64)
     flow = DenseRigidBasis(camera).flow(np.zeros(3), v, 1.0 / stats.mean_depth_m, dtype=np.float32)
-    flows = np.zeros((k, 2, h, w), np.float32)
-    flows[ok] = flow
-    ang = np.where(ok[:, None], 0.0, np.nan) * np.ones((k, 3))
-    lin = np.where(ok[:, None], v[None, :], np.nan)
-    depth = np.where(ok[:, None, None], np.float32(stats.mean_depth_m), np.float32(np.nan)) * np.ones(
-        (k, h, w), np.float32)
     # the windows' settings are like's (source, windowing, camera); the units of arrays it has and this does
     # not (the egomotion solvers' inverse depth) are not, nor its rectified_events: the mean velocity is of the
     # GT poses' frame, not of a rectified one the evaluation would turn it from (eval.evaluate.pose_frame_rotation)
@@ -180,7 +172,49 @@ def egodepth_baseline(like: SolveResult, stats: TrainingStatistics, camera: Pinh
              "baseline": {"mean_depth_m": stats.mean_depth_m, "mean_velocity_m_per_s": v.tolist(),
                           "n_depth_pixels": stats.n_depth_pixels, "n_pose_pairs": stats.n_pose_pairs},
              "linear_velocity_unit": "m/s"}
+    return flow, v, attrs
+
+
+def egodepth_baseline(like: SolveResult, stats: TrainingStatistics, camera: PinholeCamera) -> SolveResult:
+    """The constant-depth, zero-rotation / mean-translation baseline on the windows of ``like`` (see the
+    module docstring); windows that are not ``ok`` in ``like`` keep their status and get NaN motion.
+
+    In memory: 1.08 MB a window at 260 x 346 (flow and depth); :func:`write_egodepth_baseline` writes the same
+    file window by window. ``like`` may be read without its flow and with ``lazy_extras`` (neither is used)."""
+    flow, v, attrs = _baseline_of(like, stats, camera)
+    h, w = like.sensor_size
+    k = len(like)
+    ok = like.ok
+    flows = np.zeros((k, 2, h, w), np.float32)
+    flows[ok] = flow
+    ang = np.where(ok[:, None], 0.0, np.nan) * np.ones((k, 3))
+    lin = np.where(ok[:, None], v[None, :], np.nan)
+    depth = np.where(ok[:, None, None], np.float32(stats.mean_depth_m), np.float32(np.nan)) * np.ones(
+        (k, h, w), np.float32)
     return replace(like, flow_px_per_s=flows, loss_before=np.full(k, np.nan), loss_after=np.full(k, np.nan),
                    seconds=np.zeros(k), iterations=np.zeros(k, np.int64),
                    extras={"angular_velocity_rad_per_s": ang, "linear_velocity": lin, "depth_m": depth},
                    attrs=attrs)
+
+
+def write_egodepth_baseline(path, like: SolveResult, stats: TrainingStatistics, camera: PinholeCamera) -> Path:
+    """:func:`egodepth_baseline` written to the result file ``path`` (atomically) one window at a time, the file
+    ``cmax.result_file.write_result`` writes of it, in memory of one window whatever the number of windows (the
+    whole result held 1.08 MB a window at 260 x 346). ``like``: read without its flow (``load_flow=False``)."""
+    flow, v, attrs = _baseline_of(like, stats, camera)
+    h, w = like.sensor_size
+    nan3 = np.full(3, np.nan)
+    zeros = np.zeros((2, h, w), np.float32)
+    depth_ok = np.full((h, w), stats.mean_depth_m, np.float32)
+    depth_not = np.full((h, w), np.nan, np.float32)
+    specs = {"angular_velocity_rad_per_s": ((3,), np.float64), "linear_velocity": ((3,), np.float64),
+             "depth_m": ((h, w), np.float32)}
+    with ResultWriter(path, len(like), (h, w), attrs, specs) as writer:
+        for i, ok in enumerate(like.ok):
+            writer.write(i, WindowRecord(
+                float(like.t0_s[i]), float(like.t1_s[i]), flow if ok else zeros, float("nan"), float("nan"), 0.0, 0,
+                int(like.num_events[i]), like.status[i], -1 if like.event_i0 is None else int(like.event_i0[i]),
+                -1 if like.event_i1 is None else int(like.event_i1[i]),
+                {"angular_velocity_rad_per_s": np.zeros(3) if ok else nan3, "linear_velocity": v if ok else nan3,
+                 "depth_m": depth_ok if ok else depth_not}))
+    return Path(path)

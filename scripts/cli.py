@@ -2028,12 +2028,11 @@ def _add_baseline(p: argparse.ArgumentParser) -> None:
 def _run_baseline(args) -> int:
     from cmax.atomic import commit_temp, discard_temp, make_temp
     from cmax.camera import CameraError, PinholeCamera
-    from cmax.result_file import write_result
     from eval.baselines import (
-        egodepth_baseline,
         load_training_statistics,
         training_statistics,
         training_statistics_json,
+        write_egodepth_baseline,
     )
     from eval.calibration import CalibrationError, is_calib_txt, read_calib_txt, read_camera
     from eval.mvsec_gt import MvsecGTError
@@ -2052,7 +2051,9 @@ def _run_baseline(args) -> int:
     if args.save_stats is not None and args.train_gt is None:
         raise CliError("--save-stats needs --train-gt (the statistics are computed from the GT files)")
     _refuse_existing([args.out] + ([args.save_stats] if args.save_stats else []), args.overwrite, "baseline")
-    like = read_result(args.like)
+    # (its windows and settings: neither its flow nor its dense extras are read, and the baseline is written window
+    # by window; the whole of both took 2.5 MB a window at 260 x 346, 5.6 GB peak for 2,169 windows)
+    like = read_result(args.like, load_flow=False, lazy_extras=True)
     path = _camchain_path(args.calib)
     try:
         key = "cam1" if like.attrs.get("camera") == "right" else "cam0"
@@ -2062,7 +2063,7 @@ def _run_baseline(args) -> int:
             stats = training_statistics(args.train_gt)
         else:
             stats = load_training_statistics(args.train_stats)
-        base = egodepth_baseline(like, stats, cam)
+        cam.check_sensor_size(like.sensor_size)
     except (CameraError, CalibrationError) as exc:
         raise CliError(_calib_error(path, exc)) from exc
     except MvsecGTError as exc:
@@ -2076,13 +2077,13 @@ def _run_baseline(args) -> int:
             stats_tmp = make_temp(args.save_stats)
             stats_tmp.write_text(training_statistics_json(stats, args.train_gt), encoding="utf-8")
         with interrupts.deferred():
-            out = write_result(args.out, base)
+            out = write_egodepth_baseline(args.out, like, stats, cam)
             if stats_tmp is not None:
                 print(f"cmax baseline: statistics -> {commit_temp(stats_tmp, args.save_stats)}")
     finally:
         discard_temp(stats_tmp)
     v = stats.mean_velocity_m_per_s
-    print(f"cmax baseline: {len(base)} windows, depth {stats.mean_depth_m:.3f} m, velocity "
+    print(f"cmax baseline: {len(like)} windows, depth {stats.mean_depth_m:.3f} m, velocity "
           f"({v[0]:.3f}, {v[1]:.3f}, {v[2]:.3f}) m/s, no rotation -> {out}")
     return 0
 

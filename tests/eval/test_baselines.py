@@ -172,15 +172,15 @@ def test_cli(tmp_path, capsys, monkeypatch):
     # a result write that fails (a full disk, say) leaves no statistics file either, nor a temporary: the
     # rerun is not refused for a statistics file alone
     import cmax.atomic
-    import cmax.result_file
+    import eval.baselines
 
-    def full_disk(path, result):
+    def full_disk(path, *args):
         raise OSError(28, "No space left on device", str(path))
 
     run = ["baseline", "--like", str(like), "--train-gt", str(gt), "--calib", str(calib), "--out",
            str(tmp_path / "b7.h5"), "--save-stats", str(tmp_path / "s7.json")]
     with monkeypatch.context() as m:
-        m.setattr(cmax.result_file, "write_result", full_disk)
+        m.setattr(eval.baselines, "write_egodepth_baseline", full_disk)  # (the file is written window by window)
         assert main(run) != 0
     assert "No space left" in capsys.readouterr().err
     assert not (tmp_path / "s7.json").exists() and not (tmp_path / "b7.h5").exists()
@@ -243,3 +243,45 @@ def test_the_baseline_of_a_rectified_result_is_scored_in_the_gt_poses_frame(tmp_
     base = write_result(tmp_path / "base.h5", egodepth_baseline(like, training_statistics([a]), CAM))
     gt_xyz, est_xyz, _ = trajectory_from_result(base, a, check_names=False)
     np.testing.assert_allclose(est_xyz, gt_xyz, rtol=0, atol=1e-9)
+
+
+def test_cmax_baseline_is_written_window_by_window_without_reading_the_like_s_maps(tmp_path, monkeypatch):
+    """``cmax baseline`` read the --like result whole (its dense flow and extras) and built its own flow and depth
+    for every window in memory before writing: 2.5 MB a window at 260 x 346, 5.6 GB peak for 2,169 windows. The
+    like's flow and dense maps are not read now and the file is written a window at a time; it is the file
+    ``write_result(egodepth_baseline(...))`` writes."""
+    import h5py
+
+    from eval.baselines import save_training_statistics
+
+    rng = np.random.default_rng(0)
+    stats = training_statistics([_gt(tmp_path / "a_gt.hdf5", 2.0, 4.0, rng)])
+    stats_json = save_training_statistics(stats, tmp_path / "stats.json")
+    k = 3
+    like_mem = dataclasses.replace(_like(k), extras={"inverse_depth": np.full((k, H, W), 0.3, np.float32),
+                                                     "angular_velocity_rad_per_s": np.zeros((k, 3))})
+    like = write_result(tmp_path / "like.h5", like_mem)
+    calib = tmp_path / "calib.txt"
+    calib.write_text("20.0 20.0 7.5 5.5\n")
+    reads = []
+    getitem = h5py.Dataset.__getitem__
+
+    def counted(self, args, *rest, **kw):
+        reads.append((self.file.filename, self.name))
+        return getitem(self, args, *rest, **kw)
+
+    monkeypatch.setattr(h5py.Dataset, "__getitem__", counted)
+    assert main(["baseline", "--like", str(like), "--train-stats", str(stats_json), "--calib", str(calib),
+                 "--out", str(tmp_path / "base.h5")]) == 0
+    monkeypatch.setattr(h5py.Dataset, "__getitem__", getitem)
+    of_like = {name for file, name in reads if file == str(like)}
+    assert "/status" in of_like and not of_like & {"/flow_px_per_s", "/inverse_depth"}, of_like
+    got = read_result(tmp_path / "base.h5")
+    want = read_result(write_result(tmp_path / "ref.h5", egodepth_baseline(like_mem, stats, CAM)))
+    assert got.status == want.status and got.attrs == want.attrs and sorted(got.extras) == sorted(want.extras)
+    for name in ("t0_s", "t1_s", "flow_px_per_s", "loss_before", "loss_after", "seconds", "iterations", "num_events",
+                 "event_i0", "event_i1"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)
+    for name, arr in want.extras.items():
+        assert got.extras[name].dtype == arr.dtype
+        np.testing.assert_array_equal(got.extras[name], arr, err_msg=name)
