@@ -446,9 +446,19 @@ def from_arrays(x, y, t, p, sensor_size: tuple[int, int] | None = None, *,
         x, y: pixel coordinates (any real dtype).
         t: timestamps; integer arrays are taken as microseconds, floating ones as seconds, unless
             ``time_unit`` ("s", "ms", "us", "ns") says otherwise; timedelta64 ones in their own unit.
+            Floating-point times narrower than float64 (float32, float16; ``torch.tensor`` of a list is
+            float32) are held to the readers' rule: refused where they are over :data:`TIME_STEP_ERROR_S`
+            apart at their largest value (an absolute clock: 128 s apart at 1.5e9 s), warned of over
+            :data:`TIME_STEP_WARN_S`.
         p: polarity as bool, {0, 1} or {-1, +1}.
         sensor_size: (height, width), checked against the coordinates when given.
     """
+    return _from_arrays(x, y, t, p, sensor_size, time_unit, check_resolution=True)
+
+
+def _from_arrays(x, y, t, p, sensor_size, time_unit: str | None, check_resolution: bool) -> Events:
+    """:func:`from_arrays`; ``check_resolution`` False for a reader that made the time-resolution check itself
+    (naming its file)."""
     arrays = [np.asarray(a) for a in (x, y, t, p)]
     for name, arr in zip("xytp", arrays, strict=True):
         if arr.ndim != 1:
@@ -460,6 +470,8 @@ def from_arrays(x, y, t, p, sensor_size: tuple[int, int] | None = None, *,
         if arr.dtype == np.bool_ or not np.issubdtype(arr.dtype, np.number) or arr.dtype.kind == "c":
             raise EventsError(f"field {name!r} has a non-numeric dtype {arr.dtype}"
                               + (" (complex: a coordinate is a real number)" if arr.dtype.kind == "c" else ""))
+    if check_resolution:  # (float32 seconds of an absolute clock had collapsed into 128 s steps silently)
+        _check_time_resolution(None, arrays[2], time_unit)
     xs = arrays[0].astype(np.float32)
     ys = arrays[1].astype(np.float32)
     ts = _convert_time(arrays[2], time_unit)
@@ -564,8 +576,8 @@ def load_npz(path: str | Path, sensor_size: tuple[int, int] | None = None, *,
         raise EventsError(f"{path}: cannot read as .npz ({type(exc).__name__}: {exc})") from exc
     _check_time_resolution(path, arrays["t"], time_unit)
     try:
-        return from_arrays(arrays["x"], arrays["y"], arrays["t"], arrays["p"], sensor_size,
-                           time_unit=time_unit)
+        return _from_arrays(arrays["x"], arrays["y"], arrays["t"], arrays["p"], sensor_size, time_unit,
+                            check_resolution=False)
     except EventsError as exc:
         raise EventsError(f"{path}: {exc}") from exc
 
@@ -740,10 +752,11 @@ def float_time_step(dtype, ends, scale: float = 1.0) -> tuple[float, float]:
     return t_max, float(np.spacing(np.dtype(dtype).type(t_max))) * float(scale)
 
 
-def _check_time_resolution(path: Path, t: np.ndarray, time_unit: str | None) -> None:
-    """The rule :class:`cmax.mvsec.MvsecData` holds its files to, for an ``.npz``'s floating-point ``t`` narrower
-    than float64: an :class:`EventsError` where its values are over :data:`TIME_STEP_ERROR_S` apart at its
-    largest time (every event in one window of no duration), a warning above :data:`TIME_STEP_WARN_S`."""
+def _check_time_resolution(path: Path | None, t: np.ndarray, time_unit: str | None) -> None:
+    """The rule :class:`cmax.mvsec.MvsecData` holds its files to, for an ``.npz``'s (``path``; None: arrays
+    given to :func:`from_arrays`) floating-point ``t`` narrower than float64: an :class:`EventsError` where its
+    values are over :data:`TIME_STEP_ERROR_S` apart at its largest time (every event in one window of no
+    duration), a warning above :data:`TIME_STEP_WARN_S`."""
     if not (t.dtype.kind == "f" and t.dtype.itemsize < 8 and t.size):
         return
     scale = TIME_UNITS.get("s" if time_unit is None else time_unit)
@@ -753,10 +766,11 @@ def _check_time_resolution(path: Path, t: np.ndarray, time_unit: str | None) -> 
     what = (f"t: times stored as {t.dtype} are {step:.3g} s apart at t = {t_max:.6g}"
             f"{'' if time_unit in (None, 's') else ' ' + time_unit}; store them as float64 seconds or integer "
             "microseconds")
+    where = "" if path is None else f"{path}: "
     if step > TIME_STEP_ERROR_S:
-        raise EventsError(f"{path}: {what} (the windows' event timing is lost)")
+        raise EventsError(f"{where}{what} (the windows' event timing is lost)")
     if step > TIME_STEP_WARN_S:
-        warnings.warn(f"{path}: {what} for microsecond timing", stacklevel=3)
+        warnings.warn(f"{where}{what} for microsecond timing", stacklevel=3 if path is not None else 4)
 
 
 def _npz_sensor_size(path: Path, what: str, value: np.ndarray) -> tuple[int, int]:

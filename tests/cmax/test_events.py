@@ -520,6 +520,35 @@ def test_npz_narrow_float_times(tmp_path):
         assert len(E.load_npz(path)) == 5
 
 
+def test_from_arrays_narrow_float_times():
+    """The .npz rule holds for arrays given in memory too: float32 seconds of an absolute clock (numpy's, or a
+    torch.tensor of a list, float32 by default) had collapsed silently into one time, every event in one window
+    of no duration; from_structured and from_mvsec read through from_arrays. A short relative clock warns."""
+    torch = pytest.importorskip("torch")
+    t = 1.5e9 + np.linspace(0.0, 0.09, 5)
+    zeros, ones = np.zeros(5), np.ones(5)
+    lost = (r"^t: times stored as float32 are 128 s apart at t = 1\.5e\+09; store them as float64 seconds or "
+            r"integer microseconds \(the windows' event timing is lost\)$")
+    structured = np.zeros(5, dtype=[("x", np.uint16), ("y", np.uint16), ("t", np.float32), ("p", np.int8)])
+    structured["t"], structured["p"] = t, 1
+    for make in (lambda: E.from_arrays(zeros, zeros, t.astype(np.float32), ones),
+                 lambda: E.from_arrays(zeros, zeros, torch.tensor(t.tolist()), ones),
+                 lambda: E.from_structured(structured),
+                 lambda: E.from_mvsec(np.stack([zeros, zeros, t, ones], axis=1).astype(np.float32))):
+        with pytest.raises(EventsError, match=lost):
+            make()
+    with pytest.warns(UserWarning, match=r"^t: times stored as float32 are 7.63e-06 s apart at t = 100.09"):
+        assert len(E.from_arrays(zeros, zeros, (t - 1.5e9 + 100.0).astype(np.float32), ones)) == 5
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        ev = E.from_arrays(zeros, zeros, np.linspace(0.0, 0.09, 5).astype(np.float32), ones)
+        np.testing.assert_array_equal(ev.t, np.linspace(0.0, 0.09, 5).astype(np.float32).astype(np.float64))
+        assert np.unique(E.from_arrays(zeros, zeros, t, ones).t).size == 5
+        # microseconds in float32 are read at their own scale: 1e8 us is 8 us apart in float32, 8e-6 s
+        with pytest.warns(UserWarning, match="are 8e-06 s apart"):
+            E.from_arrays(zeros, zeros, np.full(5, 1e8, np.float32), ones, time_unit="us")
+
+
 def test_npz_truncated_and_corrupt(tmp_path):
     good = tmp_path / "good.npz"
     np.savez(good, t=np.arange(100), x=np.zeros(100), y=np.zeros(100), p=np.ones(100))
