@@ -24,7 +24,7 @@ import numpy as np
 from cmax.events import _number, _whole_size
 from cmax.se3 import rotation_defects
 from eval._checks import real_array
-from eval.protocols import FlowProtocol
+from eval.protocols import FlowProtocol, get_protocol
 
 __all__ = [
     "MetricsError",
@@ -105,10 +105,24 @@ def event_mask_image(event_count, mode: str) -> np.ndarray:
     raise MetricsError(f"unknown event mask mode {mode!r}")
 
 
-def flow_eval_mask(gt_px, event_count_image, protocol: FlowProtocol, outdoor: bool,
+def _protocol(protocol) -> FlowProtocol:
+    """``protocol`` as a :class:`FlowProtocol`: one, or the name of a preset (``"standard"``, ``"evflownet"``, as
+    ``eval.evaluate.evaluate_flow`` and ``cmax evaluate --protocol`` take it), else a TypeError (a name reached
+    an attribute of the protocol: a bare "'str' object has no attribute 'valid_gt'")."""
+    if isinstance(protocol, FlowProtocol):
+        return protocol
+    if isinstance(protocol, str):
+        return get_protocol(protocol)
+    raise TypeError(f"protocol must be an eval.protocols.FlowProtocol or the name of one (\"standard\", "
+                    f"\"evflownet\"), got {type(protocol).__name__}")
+
+
+def flow_eval_mask(gt_px, event_count_image, protocol: FlowProtocol | str, outdoor: bool,
                    gt_valid=None) -> np.ndarray:
     """(H, W) bool mask of the pixels a protocol evaluates: region (crop, hood) & valid GT & events
-    (& ``gt_valid`` when ``protocol.use_gt_valid_mask`` and it is given)."""
+    (& ``gt_valid`` when ``protocol.use_gt_valid_mask`` and it is given). ``protocol``: a
+    :class:`~eval.protocols.FlowProtocol` or a preset's name (:func:`eval.protocols.get_protocol`)."""
+    protocol = _protocol(protocol)
     gt = _flow_array("gt_px", gt_px)
     h, w = gt.shape[1:]
     count = real_array("event_count_image", event_count_image, MetricsError, allow_bool=True)
@@ -137,14 +151,15 @@ def flow_eval_mask(gt_px, event_count_image, protocol: FlowProtocol, outdoor: bo
     return mask
 
 
-def flow_error(pred_px, gt_px, event_count_image, protocol: FlowProtocol, outdoor: bool,
+def flow_error(pred_px, gt_px, event_count_image, protocol: FlowProtocol | str, outdoor: bool,
                gt_valid=None) -> dict:
     """Errors of one window's predicted displacement against the GT displacement.
 
     Args:
         pred_px, gt_px: (2, H, W) displacement over the window in pixels (full frame).
         event_count_image: (H, W) events per pixel in the window (see :func:`event_count_image`).
-        protocol: masks, crop and outlier rule (:mod:`eval.protocols`).
+        protocol: masks, crop and outlier rule (:mod:`eval.protocols`): a ``FlowProtocol``, or a preset's name
+            (``"standard"``, ``"evflownet"``).
         outdoor: drop the car hood rows.
         gt_valid: optional (H, W) propagation mask (used when ``protocol.use_gt_valid_mask``).
     Returns:
@@ -154,6 +169,7 @@ def flow_error(pred_px, gt_px, event_count_image, protocol: FlowProtocol, outdoo
     Raises:
         MetricsError: mismatched shapes, or a NaN/inf prediction on an evaluated pixel.
     """
+    protocol = _protocol(protocol)
     pred = _flow_array("pred_px", pred_px)
     gt = _flow_array("gt_px", gt_px)
     if pred.shape != gt.shape:

@@ -225,6 +225,24 @@ def test_empty_window_and_bad_input():
         endpoint_error(pred[0], gt[0])
 
 
+def test_protocol_by_name():
+    """flow_error and flow_eval_mask take a preset's name, as evaluate_flow(protocol="standard") does (a name was a
+    bare AttributeError, "'str' object has no attribute 'valid_gt'"); anything else is a TypeError naming it."""
+    pred, gt, counts = case(POINTS)
+    for name in ("standard", "evflownet"):
+        for outdoor in (False, True):
+            assert flow_error(pred, gt, counts, name, outdoor) == flow_error(pred, gt, counts, PROTOCOLS[name],
+                                                                              outdoor)
+            np.testing.assert_array_equal(flow_eval_mask(gt, counts, name, outdoor),
+                                          flow_eval_mask(gt, counts, PROTOCOLS[name], outdoor))
+    with pytest.raises(ProtocolError, match="unknown flow protocol 'std'"):
+        flow_error(pred, gt, counts, "std", False)
+    for call in (flow_error, lambda *a: flow_eval_mask(*a[1:])):
+        with pytest.raises(TypeError, match=r"^protocol must be an eval\.protocols\.FlowProtocol or the name of one "
+                                            r"\(\"standard\", \"evflownet\"\), got NoneType$"):
+            call(pred, gt, counts, None, False)
+
+
 def test_aggregation_is_mean_of_window_means():
     rows = [{"aee": 1.0, "outlier_pct": 0.0, "n_pixels": 1}, {"aee": 3.0, "outlier_pct": 50.0, "n_pixels": 3},
             {"aee": float("nan"), "outlier_pct": float("nan"), "n_pixels": 0}]
