@@ -118,7 +118,7 @@ class Events:
     def slice_time(self, t0_s: float, t1_s: float) -> Events:
         """Events with ``t0_s <= t < t1_s`` (half open, so consecutive windows never share an event; real numbers,
         else a TypeError)."""
-        t0_s, t1_s = _number(t0_s, "t0_s"), _number(t1_s, "t1_s")
+        t0_s, t1_s = _time_bound(t0_s, "t0_s"), _time_bound(t1_s, "t1_s")
         if not (np.isfinite(t0_s) and np.isfinite(t1_s)):
             raise EventsError(f"window bounds must be finite, got [{t0_s}, {t1_s})")
         if t1_s < t0_s:
@@ -200,6 +200,27 @@ def _number(value, name: str, integer: bool = False) -> float | int:
     raise TypeError(f"{name} must be {'an integer' if integer else 'a real number'}, got {shown}")
 
 
+def _time_bound(value, name: str) -> float:
+    """:func:`_number` of a window bound in seconds, held to the readers' rule for times narrower than float64
+    (:func:`_check_time_resolution`): an :class:`EventsError` where a float32 / float16 bound (a numpy scalar,
+    or ``torch.tensor(t0)``, float32 by default) is over :data:`TIME_STEP_ERROR_S` from the next value of its
+    dtype, a warning above :data:`TIME_STEP_WARN_S`. At 1.5e9 s a float32 bound is 128 s from the next: a
+    window rounded to no duration, or one 128 s long that holds the events of 128 s, solved over 128 s."""
+    t = _number(value, name)
+    if isinstance(value, (int, float)):  # (a Python float is a float64)
+        return t
+    dtype = np.asarray(value).dtype  # (a 0-d value: _number refused any other)
+    if dtype.kind == "f" and dtype.itemsize < 8 and np.isfinite(t):
+        step = float(np.spacing(dtype.type(abs(t))))
+        what = (f"{name} = {t!r} is {dtype}, whose values are {step:.3g} s apart there; pass it as a float64 "
+                "(a Python float, or a float64 array's element)")
+        if step > TIME_STEP_ERROR_S:
+            raise EventsError(f"{what} (the window's bounds are lost)")
+        if step > TIME_STEP_WARN_S:
+            warnings.warn(f"{what} for microsecond timing", stacklevel=3)
+    return t
+
+
 def check_events(events, name: str = "events") -> None:
     """TypeError naming ``name`` unless ``events`` is an :class:`Events` (a raw array, or another library's
     event type, reached an attribute the solvers read: an AttributeError deep inside them)."""
@@ -214,9 +235,9 @@ def check_window(events: Events, t0_s: float, t1_s: float, sensor_size: tuple[in
     inside them (up to 5 % of the window's length either side: a boundary event of an index convention);
     and, for events without a sensor size, coordinates on the ``sensor_size`` (H, W) the solver works on.
     Raises :class:`EventsError` naming the problem (TypeError for ``events`` that are no :class:`Events`, or bounds
-    that are no real numbers)."""
+    that are no real numbers; a float32 bound too coarse for its time, as :func:`_time_bound`)."""
     check_events(events)
-    t0, t1 = _number(t0_s, "t0_s"), _number(t1_s, "t1_s")
+    t0, t1 = _time_bound(t0_s, "t0_s"), _time_bound(t1_s, "t1_s")
     if not (np.isfinite(t0) and np.isfinite(t1)):
         raise EventsError(f"window bounds must be finite, got [{t0_s}, {t1_s}]")
     n = len(events)
@@ -236,8 +257,8 @@ def check_window(events: Events, t0_s: float, t1_s: float, sensor_size: tuple[in
 
 def normalised_time(t_s: np.ndarray, t0_s: float, t1_s: float) -> np.ndarray:
     """``(t - t0) / (t1 - t0)`` as float64: 0 at the window start, 1 at its end (bounds that are no real numbers:
-    a TypeError)."""
-    t0, t1 = _number(t0_s, "t0_s"), _number(t1_s, "t1_s")
+    a TypeError; a float32 one, as :func:`check_window`)."""
+    t0, t1 = _time_bound(t0_s, "t0_s"), _time_bound(t1_s, "t1_s")
     duration = t1 - t0
     if not duration > 0:
         raise EventsError(f"zero_duration: window [{t0_s}, {t1_s}] has no positive length")

@@ -14,7 +14,7 @@ import numpy as np
 from numba import njit, prange
 
 from . import _numba_setup
-from .events import Events, EventsError, _number, _sensor_size, check_events
+from .events import Events, EventsError, _sensor_size, _time_bound, check_events
 
 __all__ = ["event_volume"]
 
@@ -181,8 +181,8 @@ def event_volume(events: Events, num_bins: int = 9, sensor_size: tuple[int, int]
     if needed > np.iinfo(np.intp).max:
         raise EventsError(f"{what()}: beyond any memory")
     # (float() read the string "0" as 0 s and True as 1 s; an empty window's are checked too)
-    t0 = None if t0_s is None else _number(t0_s, "t0_s")
-    t1 = None if t1_s is None else _number(t1_s, "t1_s")
+    t0 = None if t0_s is None else _time_bound(t0_s, "t0_s")  # (a float32 one: as the solvers' bounds)
+    t1 = None if t1_s is None else _time_bound(t1_s, "t1_s")
     if n == 0:
         try:  # (numpy's own MemoryError named neither argument)
             return np.zeros((channels, height, width), dtype=np.float32)

@@ -549,6 +549,48 @@ def test_from_arrays_narrow_float_times():
             E.from_arrays(zeros, zeros, np.full(5, 1e8, np.float32), ones, time_unit="us")
 
 
+def test_float32_window_bounds_at_an_absolute_time_are_refused():
+    """A float32 bound (np.float32, or torch.tensor(t0), float32 by default) at 1.5e9 s is a multiple of 128 s: the
+    bounds of a 30 ms window either met (a window of no duration, flagged zero_duration) or, straddling a multiple
+    of 64 s, made [1.5e9, 1.5e9 + 128): slice_time gave the events of 128 s and a solver took them as one window,
+    silently. The bounds of slice_time, check_window (every solver's), normalised_time and event_volume are
+    refused there; a float32 bound of a short relative clock is fine (a warning where it is coarser than 1 us)."""
+    from cmax.patch_flow import PatchFlowSolver
+    from cmax.volume import event_volume
+
+    torch = pytest.importorskip("torch")
+    t = 1.5e9 + np.arange(0.0, 200.0, 0.01)
+    ev = E.from_arrays(np.zeros(t.size), np.zeros(t.size), t, np.ones(t.size), (4, 4))
+    t0, t1 = 1.5e9 + 63.99, 1.5e9 + 64.02  # (float32: 1.5e9 and 1.5e9 + 128)
+    window = ev.slice_time(t0, t1)
+    assert len(window) == 3
+    lost = (r"^t0_s = 1500000000\.0 is float32, whose values are 128 s apart there; pass it as a float64 \(a Python "
+            r"float, or a float64 array's element\) \(the window's bounds are lost\)$")
+    for b0, b1 in ((np.float32(t0), np.float32(t1)), (torch.tensor(t0), torch.tensor(t1)),
+                   (np.array(t0, np.float32), np.array(t1, np.float32))):
+        with pytest.raises(EventsError, match=lost):
+            ev.slice_time(b0, b1)
+        with pytest.raises(EventsError, match=lost):
+            E.check_window(window, b0, b1, (4, 4))
+        with pytest.raises(EventsError, match=lost):
+            PatchFlowSolver((4, 4)).solve(window, b0, b1)
+        with pytest.raises(EventsError, match=lost):
+            E.normalised_time(window.t, b0, b1)
+        with pytest.raises(EventsError, match=lost):
+            event_volume(window, 3, t0_s=b0, t1_s=b1)
+    with pytest.raises(EventsError, match=r"^t1_s = 1500000128\.0 is float32"):
+        ev.slice_time(t0, np.float32(t1))
+    # float64 numpy / torch bounds, and float32 ones of a short relative clock, are taken as they are
+    assert len(ev.slice_time(np.float64(t0), torch.tensor(t1, dtype=torch.float64))) == 3
+    rel = E.from_arrays(np.zeros(4), np.zeros(4), [0.0, 0.01, 0.02, 0.03], np.ones(4), (4, 4))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert len(rel.slice_time(np.float32(0.0), torch.tensor(0.025))) == 3
+        E.check_window(rel, np.float32(0.0), np.float32(0.03), (4, 4))
+    with pytest.warns(UserWarning, match=r"^t1_s = 100\.0 is float32, whose values are 7\.63e-06 s apart there"):
+        rel.slice_time(0.0, np.float32(100.0))
+
+
 def test_npz_truncated_and_corrupt(tmp_path):
     good = tmp_path / "good.npz"
     np.savez(good, t=np.arange(100), x=np.zeros(100), y=np.zeros(100), p=np.ones(100))
