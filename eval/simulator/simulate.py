@@ -210,6 +210,16 @@ class SimConfig:
     def __post_init__(self) -> None:
         positive = ["camera_scale", "baseline_m", "speed_scale", "driving_speed_mps", "contrast_threshold",
                     "max_px_per_step", "chunk_s", "frame_rate_hz", "gt_rate_hz", "flash_hz"]
+        nonneg = ["still_start_s", "imu_rate_hz", "threshold_sigma", "refractory_s", "noise_rate_hz",
+                  "hot_pixel_fraction", "hot_pixel_rate_hz", "time_resolution_s", "flash_amp_log",
+                  "flash_global_amp_log",
+                  "gyro_noise_density", "gyro_random_walk", "accel_noise_density", "accel_random_walk"]
+        for name in (*positive, *nonneg, "motion_percentile", "t_start_s"):
+            # a numpy number (np.float32(0.5), np.arange's np.int64) is held as the Python number it is: it had been
+            # refused as "must be a finite number > 0, got np.float32(0.5)", which it is
+            v = getattr(self, name)
+            if isinstance(v, (np.integer, np.floating)):
+                object.__setattr__(self, name, v.item())
         for name in positive:
             v = getattr(self, name)
             if isinstance(v, bool) or not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
@@ -217,10 +227,6 @@ class SimConfig:
         small = camera_scale_error(self.camera_scale)
         if small:
             raise ValueError(f"SimConfig.camera_scale {small}")
-        nonneg = ["still_start_s", "imu_rate_hz", "threshold_sigma", "refractory_s", "noise_rate_hz",
-                  "hot_pixel_fraction", "hot_pixel_rate_hz", "time_resolution_s", "flash_amp_log",
-                  "flash_global_amp_log",
-                  "gyro_noise_density", "gyro_random_walk", "accel_noise_density", "accel_random_walk"]
         for name in nonneg:
             v = getattr(self, name)
             if isinstance(v, bool) or not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):

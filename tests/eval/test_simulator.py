@@ -674,6 +674,22 @@ def test_the_written_sequence_is_flushed_to_the_disk(tmp_path, monkeypatch):
     assert (inode(out), True) in synced  # the folder, once the three are in it
 
 
+def test_simconfig_takes_numpy_numbers_as_the_numbers_they_are():
+    """A numpy number (np.float32(0.5), an np.arange sweep's np.int64) was refused as "SimConfig.camera_scale must be
+    a finite number > 0, got np.float32(0.5)", which it is; it is held as the Python number it stands for."""
+    cfg = SimConfig(camera_scale=np.float32(0.5), frame_rate_hz=np.int64(40), noise_rate_hz=np.float32(0.25),
+                    motion_percentile=np.float32(90.0), t_start_s=np.int64(2000), progress=False)
+    assert cfg == SimConfig(camera_scale=0.5, frame_rate_hz=40, noise_rate_hz=0.25, motion_percentile=90.0,
+                            t_start_s=2000, progress=False)
+    for name, value in (("camera_scale", 0.5), ("frame_rate_hz", 40), ("noise_rate_hz", 0.25),
+                        ("motion_percentile", 90.0), ("t_start_s", 2000)):
+        assert type(getattr(cfg, name)) is type(value), name
+    with pytest.raises(ValueError, match=r"^SimConfig.camera_scale must be a finite number > 0, got -0.5$"):
+        SimConfig(camera_scale=np.float32(-0.5))
+    with pytest.raises(ValueError, match=r"^SimConfig.noise_rate_hz must be a finite number >= 0, got np.True_$"):
+        SimConfig(noise_rate_hz=np.bool_(True))
+
+
 @pytest.mark.parametrize(("field", "value", "message"), [
     ("max_steps_per_chunk", 2.5, r"SimConfig.max_steps_per_chunk must be an integer >= 1, got 2.5"),
     ("num_lamps", 1.9, r"SimConfig.num_lamps must be an integer >= 1, got 1.9"),
