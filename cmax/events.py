@@ -543,23 +543,33 @@ def from_mvsec(array, sensor_size: tuple[int, int] | None = (260, 346)) -> Event
 
 def from_structured(array, sensor_size: tuple[int, int] | None = None, *,
                     time_unit: str | None = None) -> Events:
-    """Events from a structured array with fields x, y, t, p (tonic, DSEC, aedat layouts).
+    """Events from a structured array with fields x, y, t, p (tonic, DSEC, aedat layouts), or from columns by
+    name: a mapping of arrays (a dict, a pandas DataFrame, an h5py group such as a DSEC file's ``events``).
 
     Integer ``t`` is taken as microseconds unless ``time_unit`` says otherwise; polarity may be bool,
     {0, 1} or {-1, +1}. Fields named ``timestamp`` / ``polarity`` are accepted as aliases.
     """
-    a = np.asarray(array)
-    names = a.dtype.names
-    if names is None:
-        raise EventsError("expected a structured array with fields x, y, t, p; got a plain array "
-                          f"of dtype {a.dtype} (use from_mvsec for (N, 4) arrays)")
+    if not isinstance(array, np.ndarray) and callable(getattr(array, "keys", None)):
+        # (a dict, DataFrame or h5py group was read by np.asarray as one object, or a DataFrame as a 2-D array of
+        # its columns in their own order: "a plain array", with from_mvsec's fixed x, y, t, p order suggested)
+        names = tuple(str(k) for k in array.keys())
+        what, get = "columns", lambda name: np.asarray(array[name])
+    else:
+        a = np.asarray(array)
+        names = a.dtype.names
+        if names is None:
+            raise EventsError("expected a structured array with fields x, y, t, p, or a mapping of them (a dict, "
+                              f"a DataFrame); got a plain array of dtype {a.dtype} (use from_mvsec for MVSEC's "
+                              "(N, 4) arrays, columns x, y, t, p)")
+        what, get = "structured array", lambda name: a[name]
     aliases = {"t": ("t", "timestamp", "ts"), "p": ("p", "polarity", "pol"), "x": ("x",), "y": ("y",)}
     fields = {}
     for key, options in aliases.items():
         found = [o for o in options if o in names]
         if not found:
-            raise EventsError(f"structured array lacks field {key!r} (has {list(names)})")
-        fields[key] = a[found[0]]
+            raise EventsError(f"{what} lack{'s' if what == 'structured array' else ''} field {key!r} (has "
+                              f"{list(names)})")
+        fields[key] = get(found[0])
     return from_arrays(fields["x"], fields["y"], fields["t"], fields["p"], sensor_size, time_unit=time_unit)
 
 

@@ -183,6 +183,43 @@ def test_from_structured_aliases_and_errors():
         E.from_structured(np.zeros((3, 4)))
 
 
+def test_from_structured_takes_columns_by_name(tmp_path):
+    """A mapping of columns (a dict, a pandas DataFrame, a DSEC file's h5py ``events`` group) is read by name: it
+    had been one object array for numpy, or a DataFrame its 2-D array of columns in their own order, refused as
+    "a plain array" with from_mvsec suggested, which reads columns x, y, t, p whatever their names."""
+    h5py = pytest.importorskip("h5py")
+
+    class Frame:  # what from_structured needs of a pandas DataFrame: keys(), a column by name, and its 2-D array
+        def __init__(self, columns):
+            self.columns = columns
+
+        def keys(self):
+            return list(self.columns)
+
+        def __getitem__(self, name):
+            return self.columns[name]
+
+        def __array__(self, dtype=None, copy=None):
+            return np.stack([np.asarray(v, dtype=np.float64) for v in self.columns.values()], axis=1)
+
+    cols = {"t": np.array([1000, 2000, 4000]), "x": np.array([3, 1, 2], np.uint16),
+            "y": np.array([0, 2, 1], np.uint16), "p": np.array([0, 1, 1], np.uint8)}
+    want = E.from_arrays(cols["x"], cols["y"], cols["t"], cols["p"], (3, 4))
+    with h5py.File(tmp_path / "events.h5", "w") as f:
+        for k, v in cols.items():
+            f[f"events/{k}"] = v
+    with h5py.File(tmp_path / "events.h5", "r") as f:
+        from_group = E.from_structured(f["events"], (3, 4))
+    for ev in (E.from_structured(cols, (3, 4)), E.from_structured(Frame(cols), (3, 4)), from_group,
+               E.from_structured({"timestamp": cols["t"], "x": cols["x"], "y": cols["y"], "polarity": cols["p"] > 0},
+                                 (3, 4))):
+        for name in "xytp":
+            np.testing.assert_array_equal(getattr(ev, name), getattr(want, name))
+    np.testing.assert_array_equal(want.t, [1e-3, 2e-3, 4e-3])
+    with pytest.raises(EventsError, match=r"^columns lack field 'p' \(has \['t', 'x', 'y'\]\)$"):
+        E.from_structured({k: cols[k] for k in "txy"})
+
+
 def test_npz_round_trip(tmp_path):
     x, y, t, p = _arrays(12, seed=3)
     path = tmp_path / "ev.npz"
