@@ -52,7 +52,9 @@ from .events import _whole_size as _image_shape  # (an image size, or None: the 
 
 __all__ = [
     "NORMALIZE_MODES",
+    "TAU_SLACK",
     "TimestampLoss",
+    "check_normalised_tau",
     "normalize_mode",
     "sample",
     "splat",
@@ -448,6 +450,26 @@ def _f64(a, name, n=None, finite=False):
     return arr
 
 
+#: How far outside [0, 1] a normalised event time may lie (one window's length either side): the validating
+#: functions here refuse ``tau`` beyond it, times in seconds or microseconds given as it
+TAU_SLACK = 1.0
+
+
+def check_normalised_tau(tau: np.ndarray, name: str = "tau") -> None:
+    """ValueError unless the finite values of the float64 ``tau`` lie within :data:`TAU_SLACK` of [0, 1]: the
+    window's normalised time ``(t - t0) / (t1 - t0)`` (:func:`cmax.events.normalised_time`). Absolute times in
+    seconds given as ``tau`` had warped every event off the image (a loss of 0 and a zero gradient: a perfect
+    score), relative microseconds by a flow a million times the one given."""
+    finite = tau[np.isfinite(tau)]  # (NaN / inf are each caller's own error)
+    if not finite.size:
+        return
+    lo, hi = float(finite.min()), float(finite.max())
+    if lo < -TAU_SLACK or hi > 1.0 + TAU_SLACK:
+        raise ValueError(f"{name} holds values in [{lo:.6g}, {hi:.6g}]: it is the window's normalised time "
+                         "(t - t0) / (t1 - t0), in [0, 1] (cmax.events.normalised_time), not times in seconds or "
+                         f"microseconds (values more than {TAU_SLACK:g} window length outside [0, 1] are refused)")
+
+
 def _channel_images(image, name: str) -> np.ndarray:
     """A (C, H, W) float64 contiguous copy of a (C, H, W) or (H, W) image with C, H, W >= 1."""
     img = np.ascontiguousarray(real_array(name, image))
@@ -557,7 +579,9 @@ def timestamp_images(x, y, tau, pol, u, v, tau_ref: float, shape: tuple[int, int
     tau_ref = _number(tau_ref, "tau_ref")
     if not np.isfinite(tau_ref):
         raise ValueError(f"tau_ref must be a finite reference time, got {tau_ref}")
-    return _ts_images_kernel(x, _f64(y, "y", n, finite=True), _f64(tau, "tau", n, finite=True), _channels(pol, n),
+    tau = _f64(tau, "tau", n, finite=True)
+    check_normalised_tau(tau)
+    return _ts_images_kernel(x, _f64(y, "y", n, finite=True), tau, _channels(pol, n),
                              _f64(u, "u", n, finite=True), _f64(v, "v", n, finite=True), tau_ref, int(shape[0]),
                              int(shape[1]), float(eps))
 
@@ -760,7 +784,8 @@ def timestamp_loss(x, y, tau, pol, u, v, shape: tuple[int, int], tau_refs=(0.0, 
     """The timestamp loss (paper eqs. 5-8) of one window, with its exact gradient.
 
     Args:
-        x, y: (N,) pixel coordinates. tau: (N,) normalised time in [0, 1]. pol: (N,) channel 0/1
+        x, y: (N,) pixel coordinates. tau: (N,) normalised time in [0, 1] (values more than
+            :data:`TAU_SLACK` outside it are refused: times in seconds or microseconds). pol: (N,) channel 0/1
             (see :func:`polarity_channel`). u, v: (N,) flow in pixels per window.
         shape: (height, width). tau_refs: reference times (default start and end of the window).
         eps: denominator offset of T. normalize: ``True`` / ``"touched"``: divide by the number of cells
@@ -776,4 +801,5 @@ def timestamp_loss(x, y, tau, pol, u, v, shape: tuple[int, int], tau_refs=(0.0, 
     for name, arr in (("x", x), ("y", y), ("tau", tau), ("u", u), ("v", v)):
         if not np.all(np.isfinite(arr)):
             raise ValueError(f"{name} holds NaN/inf")
+    check_normalised_tau(tau)
     return TimestampLoss(shape, tau_refs, eps, normalize)(x, y, tau, _channels(pol, n), u, v, grad)

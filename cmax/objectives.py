@@ -30,7 +30,7 @@ from numba import njit
 
 from ._arrays import real_array, real_f64
 from .events import _number
-from .loss_kernels import _image_shape, splat, splat_vjp, warp
+from .loss_kernels import _image_shape, check_normalised_tau, splat, splat_vjp, warp
 
 __all__ = [
     "gaussian_iwe",
@@ -83,8 +83,16 @@ def gradient_magnitude(image: np.ndarray) -> tuple[float, np.ndarray]:
 def iwe(x, y, tau, u, v, tau_ref: float, shape: tuple[int, int], p=None) -> np.ndarray:
     """The image of warped events (H, W) at ``tau_ref``: unsigned, or weighted by ``p`` when given (real
     numbers, the polarity +-1: a bool p weighted the negative events 0, not -1)."""
-    xw, yw = warp(x, y, tau, u, v, tau_ref)
+    xw, yw = _warp_normalised(x, y, tau, u, v, tau_ref)
     return splat(xw, yw, shape, weight=_polarity_weight(p))[0]
+
+
+def _warp_normalised(x, y, tau, u, v, tau_ref):
+    """:func:`cmax.loss_kernels.warp` of a ``tau`` that is a window's normalised time
+    (:func:`cmax.loss_kernels.check_normalised_tau`: times in seconds were warped off the image, a loss of 0)."""
+    xw, yw = warp(x, y, tau, u, v, tau_ref)
+    check_normalised_tau(real_array("tau", tau))
+    return xw, yw
 
 
 def _polarity_weight(p) -> np.ndarray | None:
@@ -99,7 +107,7 @@ def _iwe_objective(measure: Callable[[np.ndarray], tuple[float, np.ndarray]], x,
     # before warp, which refuses both, saw it; its check is warp's)
     tau = real_array("tau", tau)
     weight = _polarity_weight(p)
-    xw, yw = warp(x, y, tau, u, v, tau_ref)
+    xw, yw = _warp_normalised(x, y, tau, u, v, tau_ref)
     image = splat(xw, yw, shape, weight=weight)[0]
     value, d_image = measure(image)
     gx, gy = splat_vjp(xw, yw, -d_image, weight=weight)
@@ -186,5 +194,5 @@ def gaussian_iwe(x, y, shape: tuple[int, int], sigma: float = 1.0, weight=None) 
 def iwe_contrast(x, y, tau, u, v, shape: tuple[int, int], tau_ref: float = 0.5, sigma: float = 1.0) -> float:
     """Sharpness of the warped events: the variance of their :func:`gaussian_iwe` at ``tau_ref``
     (flows ``u, v`` in pixels per window; zero flow gives the plain event image's)."""
-    xw, yw = warp(x, y, tau, u, v, tau_ref)
+    xw, yw = _warp_normalised(x, y, tau, u, v, tau_ref)
     return float(gaussian_iwe(xw, yw, shape, sigma).var())

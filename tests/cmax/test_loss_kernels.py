@@ -627,3 +627,34 @@ def test_warp_reference_time_must_be_one_real_number():
         with pytest.raises(TypeError, match="^tau_ref must be a real number"):
             warp(one, one, [0.5], one, one, bad)
     assert warp(one, one, [0.5], one, one, np.float32(1.0))[0][0] == 1.5
+
+
+def test_times_in_seconds_or_microseconds_as_tau_are_refused():
+    """tau is the window's normalised time. Absolute seconds given as tau (an Events' t) warped every event off the
+    image: a loss of exactly 0 and a zero gradient, a perfect score; relative microseconds moved them by a million
+    times the flow. timestamp_loss, timestamp_images and the IWE objectives refuse a tau more than one window's
+    length outside [0, 1], naming it; the slack keeps a boundary event, and a longer span, as they were."""
+    from cmax import objectives
+
+    rng = np.random.default_rng(3)
+    n = 200
+    x, y = rng.uniform(0, W - 1, n), rng.uniform(0, H - 1, n)
+    t = 1.5e9 + np.sort(rng.uniform(0.0, 0.03, n))
+    pol, u, v = rng.integers(0, 2, n), np.full(n, 2.0), np.zeros(n)
+    calls = {
+        "timestamp_loss": lambda tau: timestamp_loss(x, y, tau, pol, u, v, (H, W)),
+        "timestamp_images": lambda tau: timestamp_images(x, y, tau, pol, u, v, 0.0, (H, W)),
+        "iwe": lambda tau: objectives.iwe(x, y, tau, u, v, 0.5, (H, W)),
+        "iwe_variance_loss": lambda tau: objectives.iwe_variance_loss(x, y, tau, u, v, (H, W)),
+        "iwe_gradient_magnitude_loss": lambda tau: objectives.iwe_gradient_magnitude_loss(x, y, tau, u, v, (H, W)),
+        "iwe_contrast": lambda tau: objectives.iwe_contrast(x, y, tau, u, v, (H, W)),
+    }
+    for call in calls.values():
+        for tau in (t, (t - t[0]) * 1e6, -(t - t[0]) * 1e3):
+            with pytest.raises(ValueError, match=r"^tau holds values in \[.*\]: it is the window's normalised time "
+                                                 r"\(t - t0\) / \(t1 - t0\), in \[0, 1\]"):
+                call(tau)
+        # a normalised time, and one a window's length either side of [0, 1], are taken
+        call((t - t[0]) / 0.03)
+        call(np.linspace(-1.0, 2.0, n))
+    assert timestamp_loss(x, y, np.linspace(-0.05, 1.05, n), pol, u, v, (H, W))[0] > 0
