@@ -18,12 +18,14 @@ is float32, as in ``cmax``. Runs on any device; not differentiable (it is the ne
 
 from __future__ import annotations
 
+import math
+import warnings
 from collections.abc import Sequence
 
 import torch
 from torch import Tensor
 
-from cmax.events import Events, EventsError
+from cmax.events import TIME_STEP_ERROR_S, TIME_STEP_WARN_S, Events, EventsError
 
 from ._checks import nonfinite_names
 from .ops import _as_offsets
@@ -51,11 +53,32 @@ def _check(x, y, t, p, num_bins, height, width):
     bad = nonfinite_names((("x", x), ("y", y), ("t", t)) + ((("p", p),) if p.is_floating_point() else ()))
     if bad:
         raise EventsError(f"{', '.join(bad)} hold(s) NaN/inf")
+    _check_time_resolution("t", t)
+
+
+def _check_time_resolution(name: str, t) -> None:
+    """The readers' rule for times narrower than float64 (``cmax.events.from_arrays``'s), on a tensor ``t`` of
+    seconds (or a window bound): an :class:`EventsError` where its float32 / float16 / bfloat16 values are over
+    ``TIME_STEP_ERROR_S`` apart at its largest magnitude, a warning above ``TIME_STEP_WARN_S``. ``torch.tensor``
+    of a list of times is float32: at 1.5e9 s its values are 128 s apart, every event at one or two times (a
+    window of no duration, or one bin of 128 s), silently."""
+    if not (isinstance(t, Tensor) and t.is_floating_point() and t.dtype.itemsize < 8 and t.numel()):
+        return
+    t_max = float(t.detach().abs().max())
+    step = torch.finfo(t.dtype).eps * 2.0 ** (math.frexp(t_max)[1] - 1) if t_max > 0 else 0.0  # (its spacing there)
+    what = (f"{name}: times stored as {t.dtype} are {step:.3g} s apart at t = {t_max:.6g}; pass them as float64 "
+            "seconds (torch.float64, torch.from_numpy of an Events' t)")
+    if step > TIME_STEP_ERROR_S:
+        raise EventsError(f"{what} (the windows' event timing is lost)")
+    if step > TIME_STEP_WARN_S:
+        warnings.warn(f"{what} for microsecond timing", stacklevel=4)
 
 
 def _per_sample(value, num: int, dtype, device) -> Tensor | None:
     if value is None:
         return None
+    if isinstance(value, Tensor):  # (a float32 bound at an absolute time: a multiple of 128 s)
+        _check_time_resolution("window bounds", value)
     out = torch.as_tensor(value, dtype=dtype, device=device).reshape(-1)
     if not bool(torch.isfinite(out).all()):
         raise EventsError(f"window bounds must be finite, got {out.tolist()}")

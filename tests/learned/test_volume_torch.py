@@ -147,3 +147,28 @@ def test_polarity_encodings_agree_with_cmax():
     for enc in ((p > 0).to(torch.int64), p > 0, (p > 0).to(torch.float32)):
         assert torch.equal(event_volume(x, y, t, enc, 5, H, W), want)
     assert (p < 0).any() and (p > 0).any()
+
+
+def test_float32_times_of_an_absolute_clock_are_refused():
+    """torch.tensor of a list of times is float32: at 1.5e9 s its values are 128 s apart, so a 30 ms window's events
+    fell on one time (zero_duration) or, straddling a multiple of 64 s, into a window of 128 s whose bins each hold
+    the events of 43 s, silently; float32 window bounds too. Both are refused as cmax.events.from_arrays refuses
+    such times, float32 times of a short relative clock are taken (warned of above 1 us apart) and float64 ones as
+    before."""
+    import warnings
+
+    t = 1.5e9 + 63.99 + np.linspace(0.0, 0.03, 5)
+    zeros, ones = torch.zeros(5), torch.ones(5)
+    with pytest.raises(EventsError, match=r"^t: times stored as torch\.float32 are 128 s apart at t = 1\.5e\+09; pass "
+                                          r"them as float64 seconds .* \(the windows' event timing is lost\)$"):
+        event_volume(zeros, zeros, torch.tensor(t.tolist()), ones, 3, 4, 4)
+    with pytest.raises(EventsError, match=r"^window bounds: times stored as torch\.float32 are 128 s apart"):
+        event_volume(zeros, zeros, torch.tensor(t), ones, 3, 4, 4, t0_s=torch.tensor(t[0]).float(),
+                     t1_s=torch.tensor(t[-1]).float())
+    with pytest.warns(UserWarning, match=r"^t: times stored as torch\.float32 are 7\.63e-06 s apart at t = 100\.03"):
+        event_volume(zeros, zeros, torch.tensor(t - 1.5e9 + 36.01, dtype=torch.float32), ones, 3, 4, 4)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        rel = event_volume(zeros, zeros, torch.tensor(t - t[0], dtype=torch.float32), ones, 3, 4, 4)
+        absolute = event_volume(zeros, zeros, torch.tensor(t), ones, 3, 4, 4)
+    torch.testing.assert_close(rel, absolute)
