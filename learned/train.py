@@ -279,6 +279,13 @@ class TrainConfig:
             except (TypeError, ValueError):
                 raise ValueError(f"{type(self).__name__}.{name} = {value!r}: must be {expected}") from None
 
+        for f in dataclasses.fields(self):
+            # a numpy number or bool (an np.arange sweep's np.int64 batch size) is held as the Python value it stands
+            # for: it had been refused as "batch_size = np.int64(8): must be a positive integer", which it is (and a
+            # checkpoint's config holds plain values: torch.load(weights_only=True) reads no numpy scalar)
+            value = getattr(self, f.name)
+            if isinstance(value, (np.integer, np.floating, np.bool_)):
+                setattr(self, f.name, value.item())
         # TOML gives lists; operator.index, not int: a crop of 32.5 or "32" px is refused, not truncated
         convert("crop", lambda v: tuple(operator.index(c) for c in v), "(H, W), two integers")
         if self.teacher_files is not None:

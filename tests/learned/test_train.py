@@ -890,6 +890,20 @@ def test_a_learning_rate_or_weight_decay_past_float32_is_named(tmp_path):
     assert TrainConfig(lr=3e37, weight_decay=3e38).lr == 3e37  # (a first step of 3e38: still a float32)
 
 
+def test_config_takes_numpy_numbers_as_the_values_they_are():
+    """A numpy number (an np.arange sweep's np.int64 batch size, an np.float32 learning rate) or np.bool_ was refused
+    as "TrainConfig.batch_size = np.int64(4): must be a positive integer", which it is; it is held as the Python
+    value it stands for (what config.json and the checkpoint, read with weights_only, hold)."""
+    from learned.train_egodepth import EgoDepthConfig
+
+    for cls in (TrainConfig, EgoDepthConfig):
+        cfg = cls(batch_size=np.int64(4), lr=np.float32(0.5), seed=np.uint32(7), random_start=np.bool_(False))
+        assert cfg == cls(batch_size=4, lr=0.5, seed=7, random_start=False)
+        assert [type(v) for v in (cfg.batch_size, cfg.lr, cfg.seed, cfg.random_start)] == [int, float, int, bool]
+    with pytest.raises(ValueError, match=r"^TrainConfig.batch_size = True: must be a positive integer$"):
+        TrainConfig(batch_size=np.bool_(True))
+
+
 def test_config_values_that_would_be_misread_are_refused(tmp_path):
     """A fractional or textual crop was truncated / converted, the text "no" for a switch counted as true, and
     an infinite flow bound passed the check to give a NaN loss at step 1."""
