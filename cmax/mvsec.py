@@ -41,6 +41,7 @@ from .events import (
     EventsError,
     _number,
     _sensor_size,
+    _time_bound,
     float_time_step,
     from_mvsec,
     implausible_time,
@@ -415,7 +416,8 @@ class MvsecData(LazyHdf5):
 
         Bisects the time column reading single values, then one block of at most 4096 times.
         """
-        t_s = float(t_s)
+        # (float() read a float32 time at 1.5e9 s, a multiple of 128 s, as it was, and the text "5" as 5 s)
+        t_s = _time_bound(t_s, "t_s")
         if np.isnan(t_s):
             raise ValueError("search_time: time is NaN")
         lo, hi = 0, self.num_events  # answer in [lo, hi]
@@ -431,7 +433,9 @@ class MvsecData(LazyHdf5):
         return lo + int(np.searchsorted(block, t_s, side="left"))
 
     def events_between_times(self, t0_s: float, t1_s: float) -> Events:
-        """Events with ``t0_s <= t < t1_s``."""
+        """Events with ``t0_s <= t < t1_s`` (real numbers; float32 ones too coarse for their time are refused, as
+        :meth:`cmax.events.Events.slice_time`'s)."""
+        t0_s, t1_s = _time_bound(t0_s, "t0_s"), _time_bound(t1_s, "t1_s")
         if t1_s < t0_s:
             raise ValueError(f"window end {t1_s} is before its start {t0_s}")
         return self.events(self.search_time(t0_s), self.search_time(t1_s))

@@ -8,6 +8,7 @@ import h5py
 import numpy as np
 import pytest
 
+from cmax.events import EventsError
 from cmax.mvsec import DEFAULT_SENSOR_SIZE, MvsecData, MvsecFormatError, write_mvsec_data
 
 H, W = 12, 16
@@ -484,3 +485,22 @@ def test_other_kinds_of_file_are_named(tmp_path):
     with pytest.raises(MvsecFormatError, match="missing key") as info:
         MvsecData(path).open()
     assert "ground-truth" not in str(info.value) and "cmax output" not in str(info.value)
+
+
+def test_search_time_refuses_float32_times_of_the_absolute_clock(tmp_path):
+    """A float32 time at 1.5e9 s is a multiple of 128 s: search_time and events_between_times took it as it was (the
+    events of a 128 s span for a 30 ms window, or none), and float() read the text "5" as 5 s. They read their times
+    as Events.slice_time does."""
+    path, ev, _, _, _ = _sequence(tmp_path, n=2000)
+    t = ev[:, 2]
+    data = MvsecData(path)
+    t0, t1 = t[100], t[100] + 0.03
+    with pytest.raises(EventsError, match=r"^t0_s = 1500000000\.0 is float32, whose values are 128 s apart there"):
+        data.events_between_times(np.float32(t0), np.float32(t1))
+    with pytest.raises(EventsError, match=r"^t_s = 1500000000\.0 is float32"):
+        data.search_time(np.float32(t0))
+    with pytest.raises(TypeError, match=r"^t_s must be a real number, got '5' \(str\)$"):
+        data.search_time("5")
+    e = data.events_between_times(np.float64(t0), t1)
+    np.testing.assert_array_equal(e.t, t[(t >= t0) & (t < t1)])
+    data.close()
