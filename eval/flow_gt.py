@@ -25,7 +25,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from cmax.events import _number
+from cmax.events import EventsError, _time_bound
 from eval._checks import real_array
 
 __all__ = ["FlowGTError", "propagate_flow_gt", "sample_nearest"]
@@ -87,8 +87,10 @@ def propagate_flow_gt(flow_dist_ts, get_flow: Callable[[int], np.ndarray], t0_s:
             (``t0 < gt_ts[0]``, ``t0 >= gt_ts[-1]``, or a chained window with ``t1 > gt_ts[-1]``).
     """
     ts = real_array("flow_dist_ts", flow_dist_ts, FlowGTError)
-    t0 = _number(t0_s, "t0_s")
-    t1 = _number(t1_s, "t1_s")
+    try:  # (a float32 bound at an absolute clock is a multiple of 128 s: the GT of another span, silently)
+        t0, t1 = _time_bound(t0_s, "t0_s"), _time_bound(t1_s, "t1_s")
+    except EventsError as exc:
+        raise FlowGTError(str(exc)) from None
     if ts.ndim != 1 or ts.shape[0] < 2:
         raise FlowGTError(f"need at least two GT timestamps, got shape {ts.shape}")
     if not np.all(np.isfinite(ts)):  # (NaN passed the order check below: a window served by the wrong interval)

@@ -21,7 +21,7 @@ from collections.abc import Iterable, Sequence
 
 import numpy as np
 
-from cmax.events import _number, _whole_size
+from cmax.events import EventsError, _number, _time_bound, _whole_size
 from cmax.se3 import rotation_defects
 from eval._checks import real_array
 from eval.protocols import FlowProtocol, get_protocol
@@ -470,7 +470,10 @@ def pose_at(pose_ts, poses, t_s) -> np.ndarray:
         raise MetricsError(f"pose_ts {ts.shape} and poses {T.shape} do not match")
     if not np.all(np.isfinite(ts)):  # (a NaN stamp passed the order check below: scipy's bare ValueError)
         raise MetricsError(f"pose_ts: holds {int(np.sum(~np.isfinite(ts)))} NaN/inf timestamp(s)")
-    t = _number(t_s, "t_s")  # (a bool was time 1, a string or an array numpy's bare errors)
+    try:  # (a bool was time 1, a string or an array numpy's bare errors; a float32 time at 1.5e9 s 128 s off)
+        t = _time_bound(t_s, "t_s")
+    except EventsError as exc:
+        raise MetricsError(str(exc)) from None
     if not ts[0] <= t <= ts[-1]:
         raise MetricsError(f"time {t!r} is outside the poses' range [{ts[0]!r}, {ts[-1]!r}]")
     if ts.shape[0] > 1 and np.any(np.diff(ts) <= 0):

@@ -260,3 +260,15 @@ def test_complex_or_bool_times_flows_and_positions_are_refused():
     with pytest.raises(FlowGTError, match=r"^y must hold real numbers, got <U"):
         sample_nearest(field, np.array([1.0]), np.array(["1"]))
     assert sample_nearest(field, np.array([1], np.int32), np.array([2.0], np.float32)).tolist() == [9.0]
+
+
+def test_float32_window_bounds_at_an_absolute_time_are_refused():
+    """A float32 bound at 1.5e9 s is a multiple of 128 s: the window [1.5e9 + 63.99, 1.5e9 + 64.02) became
+    [1.5e9, 1.5e9 + 128) and the propagation chained 128 s of GT for a 30 ms window, silently."""
+    ts = 1.5e9 + np.arange(0.0, 200.0, 0.05)
+    one = np.ones((2, 3, 4))
+    t0, t1 = 1.5e9 + 63.99, 1.5e9 + 64.02
+    flow, _ = propagate_flow_gt(ts, lambda i: one, t0, t1)
+    np.testing.assert_allclose(flow, 0.6, rtol=1e-6)  # 0.03 s of a 0.05 s step's 1 px
+    with pytest.raises(FlowGTError, match=r"^t0_s = 1500000000\.0 is float32, whose values are 128 s apart there"):
+        propagate_flow_gt(ts, lambda i: one, np.float32(t0), np.float32(t1))

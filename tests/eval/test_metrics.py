@@ -696,3 +696,13 @@ def test_outdoor_must_be_a_bool():
             STD.region_mask((200, 4), bad)
     assert flow_error(gt, gt, ones, STD, np.bool_(True))["n_pixels"] == 193 * 4
     assert flow_eval_mask(gt, ones, STD, False).sum() == 200 * 4
+
+
+def test_pose_at_refuses_a_float32_time_of_an_absolute_clock():
+    """pose_at(ts, poses, np.float32(t)) at 1.5e9 s interpolated at a multiple of 128 s: another pose, silently."""
+    ts = 1.5e9 + np.arange(0.0, 200.0, 1.0)
+    T = np.tile(np.eye(4), (ts.size, 1, 1))
+    T[:, 0, 3] = np.arange(ts.size)
+    assert pose_at(ts, T, 1.5e9 + 63.5)[0, 3] == pytest.approx(63.5)
+    with pytest.raises(MetricsError, match=r"^t_s = 1500000000\.0 is float32, whose values are 128 s apart there"):
+        pose_at(ts, T, np.float32(1.5e9 + 63.5))
