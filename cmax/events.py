@@ -534,10 +534,19 @@ def _whole_size(size) -> tuple[int, int] | None:
 
 
 def from_mvsec(array, sensor_size: tuple[int, int] | None = (260, 346)) -> Events:
-    """Events from MVSEC's (N, 4) float64 layout: columns x, y, t [s], p in {-1, +1}."""
+    """Events from MVSEC's (N, 4) float64 layout: columns x, y, t [s], p in {-1, +1}. Times that read as
+    seconds would lie beyond :data:`MAX_GUESSED_TIME_S` (epoch microseconds, say) are refused, as the MVSEC
+    reader refuses them, naming the unit they fit."""
     a = np.asarray(array)
     if a.ndim != 2 or a.shape[1] != 4:
         raise EventsError(f"MVSEC events must have shape (N, 4) [x, y, t, p], got {a.shape}")
+    if a.dtype.kind in "iuf":
+        # (time_unit "s" is the layout's, so from_arrays makes no guess to check: epoch microseconds were taken as
+        # seconds, 50 million years after 1970, every window a million times too long)
+        note = implausible_time(a[:, 2], "s")
+        if note is not None:
+            raise EventsError(f"MVSEC events: t (column 2) {note}: the (N, 4) layout holds seconds; convert them, or "
+                              "read the columns with from_arrays(x, y, t, p, time_unit=...)")
     return from_arrays(a[:, 0], a[:, 1], a[:, 2], a[:, 3], sensor_size, time_unit="s")
 
 

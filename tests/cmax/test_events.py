@@ -148,6 +148,20 @@ def test_from_mvsec():
         E.from_mvsec(arr.ravel())
 
 
+def test_from_mvsec_refuses_times_that_are_no_seconds():
+    """from_mvsec's layout fixes the unit (seconds), so from_arrays made no check of a guessed one: epoch microseconds
+    in the time column were taken as seconds 50 million years after 1970, every window a million times too long,
+    though the MVSEC reader refuses them. from_mvsec refuses them too, naming the unit they fit."""
+    t_us = 1.589e15 + np.arange(5) * 1000.0
+    rows = np.stack([np.zeros(5), np.zeros(5), t_us, np.ones(5)], axis=1)
+    with pytest.raises(EventsError, match=r"^MVSEC events: t \(column 2\) reach 1\.59e\+15 s, 50,352,372 years "
+                                          r"after 1970; as us they reach 1\.589e\+09 s \(the year 2020\): the \(N, 4\) "
+                                          r"layout holds seconds"):
+        E.from_mvsec(rows)
+    rows[:, 2] *= 1e-6
+    np.testing.assert_allclose(E.from_mvsec(rows).t, t_us * 1e-6)
+
+
 @pytest.mark.parametrize("pol_dtype, pol_values", [
     (np.bool_, [True, False, True, True]),
     (np.uint8, [1, 0, 1, 1]),
