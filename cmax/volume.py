@@ -141,8 +141,8 @@ def event_volume(events: Events, num_bins: int = 9, sensor_size: tuple[int, int]
         num_bins: B >= 2, the number of time bins.
         sensor_size: (height, width); defaults to ``events.sensor_size``.
         t0_s, t1_s: the time that maps to bin 0 and to bin B - 1; default: the first and last event.
-            Events outside [t0, t1] keep only the weight that falls inside the bins. Real numbers (else a
-            TypeError).
+            Events outside [t0, t1] keep only the weight that falls inside the bins; bounds that leave every
+            event more than a bin outside (an all-zero volume) are refused. Real numbers (else a TypeError).
         split_polarity: False: one signed volume (B, H, W), weight p_i (the paper). True: unsigned
             counts with separate channels per polarity, (2B, H, W): bins 0..B-1 positive events,
             B..2B-1 negative events.
@@ -197,6 +197,15 @@ def event_volume(events: Events, num_bins: int = 9, sensor_size: tuple[int, int]
             t1 = t0  # a single event: t* = 0, bin 0
         else:
             raise EventsError(f"zero_duration: window [{t0}, {t1}] has no positive length ({n} events)")
+    else:
+        # an event more than one bin outside [t0, t1] puts no weight in the volume: bounds that leave every event
+        # there (microseconds for seconds, another clock's times) gave an all-zero volume without a word
+        spacing = (t1 - t0) / (int(num_bins) - 1)
+        first, last = float(events.t[0]), float(events.t[-1])
+        if last <= t0 - spacing or first >= t1 + spacing:
+            raise EventsError(f"the events span [{first!r}, {last!r}] s, every one more than a bin outside the bounds "
+                              f"t0_s, t1_s = [{t0!r}, {t1!r}] s: the volume would be all zero (give the bounds in "
+                              "seconds on the events' clock)")
     try:
         return _volume_kernel(events.x, events.y, events.t, events.p, t0, t1, int(num_bins), height, width,
                               bool(split_polarity), threads)

@@ -217,3 +217,21 @@ def test_a_volume_beyond_any_memory_is_named():
     # (an empty window's zero volume: numpy's "Unable to allocate 56.8 PiB", naming no argument)
     with pytest.raises(MemoryError, match=r"num_bins=1000000000000000 on the 4x4 sensor_size .* not enough memory"):
         event_volume(ev.slice_index(0, 0), 10**15)
+
+
+def test_bounds_that_leave_every_event_outside_the_bins_are_refused():
+    """Bounds in microseconds for events in seconds (or on another clock) left every event more than a bin outside
+    [t0, t1]: an all-zero volume, without a word. They are refused; bounds a partial window away still give a volume
+    of what falls inside (an event less than a bin outside keeps its weight there)."""
+    ev = _random_events(7, n=50)
+    t0, t1 = float(ev.t[0]), float(ev.t[-1])
+    for b0, b1 in ((t0 * 1e6, t1 * 1e6), (t1 + 1.0, t1 + 2.0), (t0 - 2.0, t0 - 1.0)):
+        with pytest.raises(EventsError, match=r"^the events span \[.*\] s, every one more than a bin outside the "
+                                              r"bounds t0_s, t1_s = \[.*\] s: the volume would be all zero"):
+            event_volume(ev, 3, (H, W), t0_s=b0, t1_s=b1)
+    span = t1 - t0
+    # the last event half a bin before t0: its weight reaches bin 0
+    vol = event_volume(ev, 3, (H, W), t0_s=t1 + 0.25 * span, t1_s=t1 + 1.25 * span)
+    assert np.abs(vol).sum() > 0
+    want = naive.event_volume(ev.x, ev.y, ev.t, ev.p, 3, H, W, t0=t1 + 0.25 * span, t1=t1 + 1.25 * span)
+    np.testing.assert_allclose(vol, want, rtol=1e-6, atol=1e-6)
