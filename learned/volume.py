@@ -142,6 +142,18 @@ def batched_event_volume(x: Tensor, y: Tensor, t: Tensor, p: Tensor, offsets: Te
         b = int(torch.nonzero(bad)[0, 0])
         raise EventsError(f"zero_duration: window {b} [{float(t0[b])}, {float(t1[b])}] has no positive length "
                           f"({int(counts[b])} events)")
+    if t0_s is not None or t1_s is not None:
+        # (as cmax.volume.event_volume: bounds that leave a window's every event more than a bin outside them, in
+        # microseconds for seconds, say, gave it an all-zero volume without a word)
+        spacing = (t1 - t0) / (nb - 1)
+        outside = nonempty.to(device) & positive & ((t64[last.to(device)] <= t0 - spacing)
+                                                    | (t64[first.to(device)] >= t1 + spacing))
+        if bool(outside.any()):
+            b = int(torch.nonzero(outside)[0, 0])
+            raise EventsError(f"window {b}: its events span [{float(t64[int(first[b])])!r}, "
+                              f"{float(t64[int(last[b])])!r}] s, every one more than a bin outside the bounds "
+                              f"t0_s, t1_s = [{float(t0[b])!r}, {float(t1[b])!r}] s: its volume would be all zero "
+                              "(give the bounds in seconds on the events' clock)")
     duration = torch.where(positive, t1 - t0, torch.ones_like(t1))
     last_bin = torch.where(positive, torch.full_like(t1, float(nb - 1)), torch.zeros_like(t1))
     batch = torch.repeat_interleave(torch.arange(num, device=device), counts.to(device), output_size=n)

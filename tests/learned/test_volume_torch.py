@@ -172,3 +172,18 @@ def test_float32_times_of_an_absolute_clock_are_refused():
         rel = event_volume(zeros, zeros, torch.tensor(t - t[0], dtype=torch.float32), ones, 3, 4, 4)
         absolute = event_volume(zeros, zeros, torch.tensor(t), ones, 3, 4, 4)
     torch.testing.assert_close(rel, absolute)
+
+
+def test_bounds_that_leave_every_event_outside_the_bins_are_refused():
+    """As cmax.volume.event_volume: bounds in microseconds for events in seconds gave an all-zero volume, unsaid.
+    A batch names its first such window; bounds that keep an event within a bin of the window are taken."""
+    t = torch.tensor([10.0, 10.01, 10.02, 20.0, 20.01, 20.02], dtype=torch.float64)
+    x = y = torch.zeros(6)
+    p = torch.ones(6)
+    with pytest.raises(EventsError, match=r"^window 0: its events span \[10\.0, 10\.02\] s, every one more than a bin "
+                                          r"outside the bounds t0_s, t1_s = \[10000000\.0, 10020000\.0\] s"):
+        event_volume(x[:3], y[:3], t[:3], p[:3], 3, 4, 4, t0_s=1e7, t1_s=1.002e7)
+    with pytest.raises(EventsError, match=r"^window 1: its events span \[20\.0, 20\.02\] s"):
+        batched_event_volume(x, y, t, p, [0, 3, 6], 3, 4, 4, t0_s=[10.0, 30.0], t1_s=[10.02, 30.02])
+    vol = batched_event_volume(x, y, t, p, [0, 3, 6], 3, 4, 4, t0_s=[10.0, 20.015], t1_s=[10.02, 20.035])
+    assert float(vol[1].abs().sum()) > 0
