@@ -117,7 +117,7 @@ from scipy.optimize import minimize
 
 from .camera import CameraError, PinholeCamera
 from .egomotion import EgomotionConfig, EgomotionResult, EgomotionSolver
-from .events import Events, EventsError, check_events, check_window
+from .events import Events, EventsError, _time_bound, check_events, check_window
 from .loss_kernels import sample, splat
 from .motion_models import rotation_basis, translation_basis
 from .patch_flow import _blas_controller
@@ -433,7 +433,9 @@ class StereoEgomotionSolver:
         result or record, for the monocular solve's warm start (``EgomotionConfig.warm_chain``; its
         ``warm_*`` extras are the monocular answer's, kept in this result's extras)."""
         start = time.perf_counter()
-        ref = float(t0_s) if reference_t0_s is None else float(reference_t0_s)
+        # (float() read reference_t0_s "0.25", the text, as a time, and True as 1 s; the window's own bounds are
+        # the monocular solve's check_window's)
+        ref = float(t0_s) if reference_t0_s is None else _time_bound(reference_t0_s, "reference_t0_s")
         # (a given reference only: the window's own start always is one; an end before it was refused as a
         # "reference_t0_s None" the caller never passed, where the monocular solve flags it zero_duration)
         if reference_t0_s is not None and not float(t0_s) <= ref <= float(t1_s):

@@ -103,3 +103,18 @@ def test_a_window_ending_before_its_start_is_not_blamed_on_reference_t0_s():
         solver.solve(ev, 0.5, 1.0, reference_t0_s=2.0)
     with pytest.raises(ValueError, match=r"refine_window: the window \[1.0, 1.0\] must end after it starts"):
         solver.refine_window(ev, 1.0, 1.0, np.zeros(SHAPE), np.zeros(3), np.zeros(3))
+
+
+def test_a_reference_time_that_is_no_number_is_a_type_error():
+    """float() read reference_t0_s given as the text "0.25" as a time, and True as 1 s (inside the window [0, 1]: no
+    error); it is read as the window's bounds are, before any solve."""
+    ev = from_arrays([1.0, 2.0], [1.0, 2.0], [0.6, 0.7], [1, -1], SHAPE, time_unit="s")
+    solver = StereoEgomotionSolver(CAM, RIGHT, ev)
+
+    def no_solve(*args, **kwargs):
+        raise AssertionError("the monocular solve ran")
+
+    solver.mono.solve = no_solve
+    for bad, shown in (("0.25", r"'0\.25' \(str\)"), (True, r"True \(bool\)")):
+        with pytest.raises(TypeError, match=rf"^reference_t0_s must be a real number, got {shown}$"):
+            solver.solve(ev, 0.0, 1.0, reference_t0_s=bad)
