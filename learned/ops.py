@@ -41,7 +41,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from cmax.loss_kernels import TimestampLoss, normalize_mode
+from cmax.loss_kernels import TAU_SLACK, TimestampLoss, normalize_mode
 
 from ._checks import is_count, is_number
 
@@ -195,6 +195,12 @@ def _timestamp_loss_raw(x: Tensor, y: Tensor, tau: Tensor, pol: Tensor, u: Tenso
             # would otherwise be dropped silently by the kernel's bounds checks
             if not np.isfinite(a.sum()) and not np.isfinite(a).all():
                 raise NonFiniteInputError(f"timestamp loss: {name} holds NaN/inf")
+            if name == "tau" and (a.min() < -TAU_SLACK or a.max() > 1.0 + TAU_SLACK):
+                # (absolute seconds given as tau: every event warped off the image, a loss of 0, unsaid)
+                raise ValueError(f"timestamp loss: tau holds values in [{a.min():.6g}, {a.max():.6g}]: it is the "
+                                 "window's normalised time (t - t0) / (t1 - t0), in [0, 1], not times in seconds or "
+                                 f"microseconds (values more than {TAU_SLACK:g} window length outside [0, 1] are "
+                                 "refused)")
             args.append(a)
         p = ps[sl].astype(np.int64, copy=False)
         lo, hi = p.min(), p.max()

@@ -30,7 +30,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-from cmax.loss_kernels import normalize_mode
+from cmax.loss_kernels import TAU_SLACK, normalize_mode
 
 from ._checks import nonfinite_names
 from .ops import (
@@ -48,12 +48,25 @@ __all__ = ["TimestampLossModule", "pick_backend", "timestamp_loss", "timestamp_l
 _BACKENDS = ("auto", "numba", "torch")
 
 
+def _check_tau_range(lo: float, hi: float) -> None:
+    """ValueError unless ``[lo, hi]``, the range of a batch's (or a sample's) ``tau``, lies within
+    ``cmax.loss_kernels.TAU_SLACK`` of [0, 1] (as ``cmax.loss_kernels.timestamp_loss``'s): absolute seconds given as
+    tau warped every event off the image, a loss of 0 and a zero gradient, unsaid."""
+    if lo < -TAU_SLACK or hi > 1.0 + TAU_SLACK:
+        raise ValueError(f"timestamp loss: tau holds values in [{lo:.6g}, {hi:.6g}]: it is the window's normalised "
+                         "time (t - t0) / (t1 - t0), in [0, 1], not times in seconds or microseconds (values more "
+                         f"than {TAU_SLACK:g} window length outside [0, 1] are refused)")
+
+
 def _validate_values(pol: Tensor, offsets: Tensor, n: int, values=()) -> None:
     """Data checks (they synchronise a GPU; skipped while compiling): ``values`` are (name, tensor) pairs that
     must be finite (NaN would otherwise turn the loss NaN with no word of where it came from)."""
     bad = nonfinite_names(values)
     if bad:
         raise NonFiniteInputError(f"timestamp loss: {bad[0]} holds NaN/inf")
+    tau = dict(values).get("tau")
+    if n and tau is not None:
+        _check_tau_range(float(tau.min()), float(tau.max()))
     if n and (int(pol.min()) < 0 or int(pol.max()) > 1):
         raise ValueError(f"timestamp loss: pol must be a channel index 0/1, got values in "
                          f"[{int(pol.min())}, {int(pol.max())}]")

@@ -252,3 +252,23 @@ def test_cuda_twin_equals_numba():
     losses.sum().backward()
     np.testing.assert_allclose(losses.detach().cpu().numpy(), ln, rtol=RTOL)
     np.testing.assert_allclose(u.grad.cpu().numpy(), un, rtol=RTOL, atol=RTOL * np.abs(un).max())
+
+
+def test_times_in_seconds_as_tau_are_refused_by_both_backends():
+    """As cmax.loss_kernels.timestamp_loss: absolute seconds given as tau warped every event off the image, a loss
+    of exactly 0 and a zero gradient on either backend; a tau more than a window's length outside [0, 1] is refused,
+    on the numba backend per sample (its op's checks), on the torch one over the batch."""
+    n = 50
+    g = torch.Generator().manual_seed(0)
+    x, y = torch.rand(n, generator=g, dtype=torch.float64) * 9, torch.rand(n, generator=g, dtype=torch.float64) * 7
+    pol = torch.randint(0, 2, (n,), generator=g)
+    u, v = torch.full((n,), 2.0, dtype=torch.float64), torch.zeros(n, dtype=torch.float64)
+    t = 1.5e9 + torch.linspace(0.0, 0.03, n, dtype=torch.float64)
+    for backend in ("numba", "torch"):
+        with pytest.raises(ValueError, match=r"^timestamp loss: tau holds values in \[1\.5e\+09, 1\.5e\+09\]: it is "
+                                             r"the window's normalised time"):
+            timestamp_loss(x, y, t, pol, u, v, 8, 10, backend=backend)
+        with pytest.raises(ValueError, match=r"^timestamp loss: tau holds values in \[0, 30000\]"):
+            timestamp_loss(x, y, (t - t[0]) * 1e6, pol, u, v, 8, 10, backend=backend)
+        assert float(timestamp_loss(x, y, torch.linspace(-1.0, 2.0, n, dtype=torch.float64), pol, u, v, 8, 10,
+                                    backend=backend)) > 0
