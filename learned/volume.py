@@ -22,6 +22,7 @@ import math
 import warnings
 from collections.abc import Sequence
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -77,6 +78,8 @@ def _check_time_resolution(name: str, t) -> None:
 def _per_sample(value, num: int, dtype, device) -> Tensor | None:
     if value is None:
         return None
+    if isinstance(value, (np.ndarray, np.floating)):  # (np.float32 bounds: as a tensor's)
+        value = torch.from_numpy(np.array(value, ndmin=1))
     if isinstance(value, Tensor):  # (a float32 bound at an absolute time: a multiple of 128 s)
         _check_time_resolution("window bounds", value)
     out = torch.as_tensor(value, dtype=dtype, device=device).reshape(-1)

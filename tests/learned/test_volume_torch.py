@@ -162,9 +162,13 @@ def test_float32_times_of_an_absolute_clock_are_refused():
     with pytest.raises(EventsError, match=r"^t: times stored as torch\.float32 are 128 s apart at t = 1\.5e\+09; pass "
                                           r"them as float64 seconds .* \(the windows' event timing is lost\)$"):
         event_volume(zeros, zeros, torch.tensor(t.tolist()), ones, 3, 4, 4)
-    with pytest.raises(EventsError, match=r"^window bounds: times stored as torch\.float32 are 128 s apart"):
-        event_volume(zeros, zeros, torch.tensor(t), ones, 3, 4, 4, t0_s=torch.tensor(t[0]).float(),
-                     t1_s=torch.tensor(t[-1]).float())
+    for b0, b1 in ((torch.tensor(t[0]).float(), torch.tensor(t[-1]).float()), (np.float32(t[0]), np.float32(t[-1])),
+                   (np.array([t[0]], np.float32), np.array([t[-1]], np.float32))):
+        with pytest.raises(EventsError, match=r"^window bounds: times stored as torch\.float32 are 128 s apart"):
+            event_volume(zeros, zeros, torch.tensor(t), ones, 3, 4, 4, t0_s=b0, t1_s=b1)
+    torch.testing.assert_close(event_volume(zeros, zeros, torch.tensor(t), ones, 3, 4, 4, t0_s=np.float64(t[0]),
+                                            t1_s=np.array(t[-1])),
+                               event_volume(zeros, zeros, torch.tensor(t), ones, 3, 4, 4))
     with pytest.warns(UserWarning, match=r"^t: times stored as torch\.float32 are 7\.63e-06 s apart at t = 100\.03"):
         event_volume(zeros, zeros, torch.tensor(t - 1.5e9 + 36.01, dtype=torch.float32), ones, 3, 4, 4)
     with warnings.catch_warnings():
