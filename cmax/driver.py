@@ -450,6 +450,10 @@ _WORKER_RUNNER: _Runner | None = None
 def _init_worker(runner: _Runner, parent_pid: int | None = None) -> None:
     global _WORKER_RUNNER
     _WORKER_RUNNER = runner
+    # a forked worker inherits the command line's SIGTERM handler (cmax.interrupts), which raises
+    # KeyboardInterrupt: the pool would catch that as the window's outcome and the worker live on, where the
+    # pool's terminate() (a SIGTERM) or a batch system's SIGTERM to every process of the job must end it
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
     if parent_pid is not None:
         _die_with_parent(parent_pid)
 

@@ -5,6 +5,10 @@ Python drops a KeyboardInterrupt raised while a finaliser runs (a ``__del__`` or
 "Exception ignored in ..."), and numba hands one raised inside a compiled kernel back as a SystemError;
 either way the interrupt would be gone and the run would go on to its end. With the record, the loop
 stops at its next step all the same.
+
+A SIGTERM (what a batch system, ``kill`` or a container's stop sends before it kills) is taken as a Ctrl-C:
+the same handler records it and raises KeyboardInterrupt, so the command stops as cleanly (finished work kept,
+no half-written file, one line) and :func:`last_signal` tells it which of the two stopped it.
 """
 
 from __future__ import annotations
@@ -13,9 +17,13 @@ import signal
 import threading
 from contextlib import contextmanager
 
-__all__ = ["carries", "check", "deferred", "note", "recording", "requested"]
+__all__ = ["STOP_SIGNALS", "carries", "check", "deferred", "last_signal", "note", "recording", "requested"]
+
+#: The signals taken as a request to stop: Ctrl-C and a polite kill (``kill``, a batch system's time limit)
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 _REQUESTED = False
+_LAST_SIGNAL: int | None = None
 
 
 def requested() -> bool:
@@ -29,10 +37,21 @@ def check() -> None:
         raise KeyboardInterrupt
 
 
-def note() -> None:
-    """Record a Ctrl-C (for a SIGINT handler of its own, as the training loop's)."""
-    global _REQUESTED
-    _REQUESTED = True
+def note(signum: int = signal.SIGINT, *, stop: bool = True) -> None:
+    """Record a Ctrl-C, or the SIGTERM ``signum`` says (for a handler of its own, as the training loop's).
+    ``stop=False`` only remembers which signal it was, for :func:`last_signal`, without asking the loops that
+    :func:`check` to stop (the training loop's first press, which lets the step under way finish)."""
+    global _REQUESTED, _LAST_SIGNAL
+    _LAST_SIGNAL = int(signum)
+    if stop:
+        _REQUESTED = True
+
+
+def last_signal() -> int | None:
+    """The signal (``signal.SIGINT`` or ``signal.SIGTERM``) of the last request to stop recorded since the last
+    :func:`recording` block began; still there after that block has ended, for the command's final message and
+    exit status (130 after a Ctrl-C, 143 after a SIGTERM). None: none was recorded."""
+    return _LAST_SIGNAL
 
 
 def carries(exc: BaseException | None) -> bool:
@@ -48,14 +67,15 @@ def carries(exc: BaseException | None) -> bool:
 
 
 def _handler(signum, frame) -> None:
-    note()
+    note(signum)
     raise KeyboardInterrupt
 
 
-def _can_set_handler() -> bool:
-    """Python lets this thread set a SIGINT handler, and Ctrl-C is not ignored (as for a shell's background job)."""
+def _can_set_handler(signum: int = signal.SIGINT) -> bool:
+    """Python lets this thread set a handler of ``signum``, and that signal is not ignored (as Ctrl-C is for a
+    shell's background job, or SIGTERM under ``nohup``-like launchers that ignore it on purpose)."""
     return threading.current_thread() is threading.main_thread() and \
-        signal.getsignal(signal.SIGINT) is not signal.SIG_IGN
+        signal.getsignal(signum) is not signal.SIG_IGN
 
 
 @contextmanager
@@ -64,37 +84,47 @@ def deferred():
     has finished, or failed, it goes to the earlier SIGINT handler (:func:`recording`'s records it and raises
     KeyboardInterrupt; Python's default raises it; a handler of its own, as the training loop's, gets up to
     two presses, its "again: stop at once"). A KeyboardInterrupt raised so replaces an error of the block
-    (that error its context). Where no handler can be set the block runs as it is. (A SIGKILL cannot be
-    held back.)"""
-    if not _can_set_handler():
-        yield
-        return
-    held = []
-    previous = signal.signal(signal.SIGINT, lambda signum, frame: held.append(frame))
+    (that error its context). A SIGTERM is held back the same way, then goes to its earlier handler
+    (:func:`recording`'s; where that is the default, the process ends by it then, as it would have at once).
+    Where no handler can be set the block runs as it is. (A SIGKILL cannot be held back.)"""
+    held: list = []
+    previous = {}
+    for signum in STOP_SIGNALS:
+        if _can_set_handler(signum):
+            previous[signum] = signal.signal(signum, lambda signum, frame: held.append((signum, frame)))
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, previous if previous is not None else signal.SIG_DFL)
-        for frame in held[:2]:
-            if not callable(previous):  # (SIG_DFL, or a handler not set from Python)
+        for signum, handler in previous.items():
+            signal.signal(signum, handler if handler is not None else signal.SIG_DFL)
+        # (a SIGTERM first: the stronger request, whose message and status the command then gives)
+        for signum, frame in [h for h in held if h[0] == signal.SIGTERM][:1] + \
+                [h for h in held if h[0] == signal.SIGINT][:2]:
+            handler = previous[signum]
+            if callable(handler):
+                handler(signum, frame)
+            elif signum == signal.SIGINT:  # (SIG_DFL, or a handler not set from Python)
                 raise KeyboardInterrupt
-            previous(signal.SIGINT, frame)
+            else:  # SIGTERM's default: the process ends by it, now that the block is done
+                signal.raise_signal(signum)
 
 
 @contextmanager
 def recording():
-    """Record every Ctrl-C while the block runs (the main thread's SIGINT handler, where Python lets one be
-    set and Ctrl-C is not ignored, as for a shell's background job); the earlier handler and a clear record
-    after it."""
-    global _REQUESTED
+    """Record every Ctrl-C and SIGTERM while the block runs (the main thread's handlers, where Python lets one
+    be set and the signal is not ignored, as Ctrl-C is for a shell's background job), each raising
+    KeyboardInterrupt; the earlier handlers and a clear record after it (:func:`last_signal` stays, for the
+    command's message)."""
+    global _REQUESTED, _LAST_SIGNAL
     _REQUESTED = False
-    installed, previous = False, None
-    if _can_set_handler():
-        previous = signal.signal(signal.SIGINT, _handler)
-        installed = True
+    _LAST_SIGNAL = None
+    previous = {}
+    for signum in STOP_SIGNALS:
+        if _can_set_handler(signum):
+            previous[signum] = signal.signal(signum, _handler)
     try:
         yield
     finally:
-        if installed:  # (None: a handler not set from Python, as where Python is embedded)
-            signal.signal(signal.SIGINT, previous if previous is not None else signal.SIG_DFL)
+        for signum, handler in previous.items():  # (None: a handler not set from Python, as where Python is embedded)
+            signal.signal(signum, handler if handler is not None else signal.SIG_DFL)
         _REQUESTED = False

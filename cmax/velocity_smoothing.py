@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import os
 import pickle
+import signal
 import warnings
 from pathlib import Path
 
@@ -107,6 +108,8 @@ def _init_refine_worker(pickled: bytes) -> None:
     # unpickled here, so that the worker opens its own files (an HDF5 handle must not cross a fork)
     global _WORKER_REFINE
     _WORKER_REFINE = pickle.loads(pickled)
+    # SIGTERM ends the worker (not the command line's handler it inherited: as cmax.driver's workers)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
 def _attempt(refine, k: int, omega, velocity):

@@ -1,7 +1,9 @@
 """The ``cmax`` command line: ``cmax <command> ...`` (``cmax --help`` lists the commands).
 
 Commands are registered in :data:`COMMANDS` as ``(name, add_arguments, run)``; adding one is a new
-entry. Errors from bad input print one line ``cmax: error: ...`` and exit with status 2.
+entry. Errors from bad input print one line ``cmax: error: ...`` and exit with status 2. A Ctrl-C (status 130)
+or a SIGTERM (status 143: ``kill``, a batch system's time limit; :mod:`cmax.interrupts`) stops a command with
+one line saying what was kept and how to continue.
 
 ``cmax solve EVENTS --out RESULT.h5`` solves per-patch flow on every window of EVENTS:
 
@@ -68,6 +70,7 @@ import contextlib
 import dataclasses
 import math
 import os
+import signal
 import sys
 import warnings
 from functools import partial
@@ -2508,6 +2511,16 @@ def _interrupted(args) -> str:
     return _INTERRUPTED.get(args.command, _INTERRUPTED[None])
 
 
+def _stopped(args) -> int:
+    """Say that a Ctrl-C (status 130) or a SIGTERM (``kill``, a batch system's time limit: status 143, 128 + 15,
+    the shell's status of a process it ended) stopped the command, and what it left (:func:`_interrupted`)."""
+    if interrupts.last_signal() == signal.SIGTERM:
+        print(f"cmax: terminated (SIGTERM); {_interrupted(args)}", file=sys.stderr)
+        return 128 + signal.SIGTERM
+    print(f"cmax: interrupted; {_interrupted(args)}", file=sys.stderr)
+    return 130
+
+
 def _format_warning(message, category, filename, lineno, line=None) -> str:
     """A warning as the command line prints it: ``cmax: warning: ...`` on one line, without the source
     file and line of the code that raised it."""
@@ -2573,15 +2586,13 @@ def main(argv: list[str] | None = None, *, nested: bool = False) -> int:
     except KeyboardInterrupt:
         if nested:
             raise
-        print(f"cmax: interrupted; {_interrupted(args)}", file=sys.stderr)
-        return 130
+        return _stopped(args)
     except Exception as exc:
         if not interrupts.carries(exc):  # a bug: the traceback is what a report needs
             raise
         if nested:  # a Ctrl-C inside a compiled kernel, come back as the SystemError it was turned into
             raise KeyboardInterrupt from exc
-        print(f"cmax: interrupted; {_interrupted(args)}", file=sys.stderr)
-        return 130
+        return _stopped(args)
     finally:
         warnings.formatwarning = default_format
 

@@ -88,3 +88,67 @@ def test_where_ctrl_c_is_ignored_the_block_runs_as_it_is():
             _ctrl_c()  # ignored
     finally:
         signal.signal(signal.SIGINT, outer)
+
+
+def _sigterm():
+    os.kill(os.getpid(), signal.SIGTERM)  # as `kill PID`, a batch system's time limit
+    for _ in range(100):
+        sum(range(1000))
+
+
+class _Unhandled(Exception):
+    pass
+
+
+@pytest.fixture
+def sigterm_trap():
+    # a SIGTERM that reaches the handler outside the code under test fails the test (instead of ending pytest)
+    def unhandled(signum, frame):
+        raise _Unhandled("SIGTERM reached the outer handler")
+
+    outer = signal.signal(signal.SIGTERM, unhandled)
+    yield unhandled
+    signal.signal(signal.SIGTERM, outer)
+
+
+def test_a_sigterm_is_recorded_as_a_request_to_stop_and_named(sigterm_trap):
+    with interrupts.recording():
+        assert interrupts.last_signal() is None
+        with pytest.raises(KeyboardInterrupt):
+            _sigterm()
+        assert interrupts.requested() and interrupts.last_signal() == signal.SIGTERM
+    assert not interrupts.requested() and interrupts.last_signal() == signal.SIGTERM  # kept for the message
+    assert signal.getsignal(signal.SIGTERM) is sigterm_trap
+
+
+def test_a_sigterm_in_the_block_is_held_back_until_it_is_done(default_sigint, sigterm_trap):
+    done = []
+    with interrupts.recording():
+        with pytest.raises(KeyboardInterrupt):
+            with interrupts.deferred():
+                _sigterm()
+                _ctrl_c()
+                done.append("after the signals")
+                assert not interrupts.requested()
+        assert done == ["after the signals"] and interrupts.last_signal() == signal.SIGTERM
+
+
+_HELD_SIGTERM_DEFAULT = """
+import os, signal, sys
+from cmax import interrupts
+with interrupts.deferred():
+    os.kill(os.getpid(), signal.SIGTERM)
+    for _ in range(100):
+        sum(range(1000))
+    print("block done", flush=True)
+print("not reached", flush=True)
+"""
+
+
+def test_where_sigterm_has_its_default_it_ends_the_process_after_the_block():
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-c", _HELD_SIGTERM_DEFAULT], capture_output=True, text=True, timeout=60,
+                          cwd=os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
+    assert done.returncode == -signal.SIGTERM and done.stdout == "block done\n", done.stderr

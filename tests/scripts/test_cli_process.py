@@ -1,0 +1,101 @@
+"""``cmax`` as a process: how it stops on a signal (SIGTERM as a batch system or ``kill`` sends it), exit statuses,
+and what it leaves on disk then."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from cmax.result_file import read_result
+
+ROOT = Path(__file__).resolve().parents[2]
+
+# `cmax solve` whose solver gets a SIGTERM (`kill PID`, a batch system's time limit) while it solves window 2: the
+# real command line, its solver wrapped (in the worker processes too, with --jobs: they are forked)
+_TERM_IN_WINDOW_2 = """
+import os, signal, sys
+from scripts import cli
+solve, calls = cli.solve_patch_flow, []
+def solver(events, t0_s, t1_s, sensor_size, **kwargs):
+    calls.append(t0_s)
+    if abs(t0_s - float(sys.argv[2])) < 1e-9:
+        os.kill(os.getppid() if sys.argv[3] == "parent" else os.getpid(), signal.SIGTERM)
+        for _ in range(100):  # the handler runs at the next bytecodes
+            sum(range(1000))
+    return solve(events, t0_s, t1_s, sensor_size, **kwargs)
+cli.solve_patch_flow = solver
+sys.exit(cli.main(sys.argv[4:]))
+"""
+
+
+def _events_npz(path: Path) -> Path:
+    rng = np.random.default_rng(0)
+    n = 4000
+    t = np.sort(rng.uniform(0.0, 0.12, n))
+    x = np.rint(rng.integers(5, 30, n) + 150.0 * t)
+    y = np.rint(rng.integers(5, 25, n) + 80.0 * t)
+    np.savez(path, t=(t * 1e6).astype(np.int64), x=x.astype(np.uint16), y=y.astype(np.uint16),
+             p=rng.integers(0, 2, n).astype(bool), sensor_size=np.array([48, 64]))
+    return path
+
+
+def _solve_terminated(tmp_path, *extra, who="self"):
+    npz = _events_npz(tmp_path / "ev in ü.npz")
+    out = tmp_path / "r.h5"
+    t0 = np.load(npz)["t"][0] * 1e-6 + 2 * 0.02  # window 2 of the 20 ms windows
+    argv = ["solve", str(npz), "--out", str(out), "--window-ms", "20", "--no-progress", *extra]
+    done = subprocess.run([sys.executable, "-c", _TERM_IN_WINDOW_2, "x", repr(float(t0)), who, *argv], cwd=ROOT,
+                          capture_output=True, text=True, timeout=300)
+    return done, out, argv
+
+
+def test_sigterm_stops_solve_like_a_ctrl_c(tmp_path):
+    done, out, argv = _solve_terminated(tmp_path)
+    # one line, the shell's status of a terminated process, nothing on stdout; no traceback
+    assert done.returncode == 128 + signal.SIGTERM, done.stderr
+    assert done.stderr == ("cmax: terminated (SIGTERM); finished windows are kept, run again with --resume to "
+                           "continue\n") and done.stdout == ""
+    parts = out.with_name("r.h5.parts")
+    assert not out.exists() and sorted(p.name for p in parts.glob("*.npz")) == [
+        "0000000.npz", "0000001.npz"]  # the windows before the one under way
+    assert not [p for p in parts.iterdir() if p.name.endswith(".tmp")]
+    resumed = subprocess.run([sys.executable, "-m", "scripts.cli", *argv, "--resume"], cwd=ROOT, capture_output=True,
+                             text=True, timeout=300)
+    assert resumed.returncode == 0, resumed.stderr
+    assert "6 windows (4 solved now, 2 reused)" in resumed.stdout and read_result(out).status == ("ok",) * 6
+
+
+def test_sigterm_to_a_solve_with_workers(tmp_path):
+    # the worker solving window 2 sends its parent the SIGTERM; the parent stops the run, the workers end with it
+    done, out, argv = _solve_terminated(tmp_path, "--jobs", "2", who="parent")
+    assert done.returncode == 128 + signal.SIGTERM, done.stderr
+    assert done.stderr == ("cmax: terminated (SIGTERM); finished windows are kept, run again with --resume to "
+                           "continue\n") and done.stdout == ""
+    assert not out.exists()  # (the windows already handed to the workers may all have finished)
+    resumed = subprocess.run([sys.executable, "-m", "scripts.cli", *argv, "--resume"], cwd=ROOT, capture_output=True,
+                             text=True, timeout=300)
+    assert resumed.returncode == 0 and read_result(out).status == ("ok",) * 6, resumed.stderr
+
+
+def test_a_solve_worker_ends_by_sigterm(tmp_path):
+    # a forked worker does not keep the command line's SIGTERM handler (which raises KeyboardInterrupt, caught by
+    # the pool as the window's outcome): the pool's terminate() and a batch system's SIGTERM end it
+    import pickle
+
+    from cmax import interrupts
+    from cmax.driver import _init_worker
+    from cmax.velocity_smoothing import _init_refine_worker  # (--smooth-velocity's refinement with --jobs)
+
+    outer = signal.getsignal(signal.SIGTERM)
+    try:
+        for start in (lambda: _init_worker(None), lambda: _init_refine_worker(pickle.dumps(None))):
+            with interrupts.recording():
+                assert signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL
+                start()
+                assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+    finally:
+        signal.signal(signal.SIGTERM, outer)
