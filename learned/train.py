@@ -873,9 +873,11 @@ def check_device(device: str, config_name: str = "TrainConfig") -> None:
 
 
 def _ignore_sigint(_worker_id: int) -> None:
-    """DataLoader worker start: Ctrl-C is the main process's to handle (it stops the workers itself),
-    so a worker does not die of it first and turn the interrupt into a worker failure."""
+    """DataLoader worker start: Ctrl-C and SIGTERM are the main process's to handle (it stops the workers
+    itself), so a worker does not die of one first (a terminal's Ctrl-C and a batch system's SIGTERM reach
+    every process of the job) and turn the interrupt into a worker failure."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
 
 def remove_stale_temporaries(run_dir: Path) -> None:
@@ -1218,22 +1220,26 @@ def _run_training(config, run_dir: Path, ckpt: dict | None, model: torch.nn.Modu
     if header is not None:
         loss_keys = header[4:-1]
     # Ctrl-C: the step under way finishes, a checkpoint of it is written (resumable exactly, as the
-    # periodic ones), then KeyboardInterrupt; a second Ctrl-C stops at once (the main thread only)
+    # periodic ones), then KeyboardInterrupt; a second Ctrl-C stops at once (the main thread only). A SIGTERM
+    # (a batch system's time limit, `kill`) the same: it leaves a grace period before its SIGKILL, a step is short
     interrupt = {"asked": False}
 
     def ask_to_stop(signum, frame):
         if interrupt["asked"]:
-            interrupts.note()
+            interrupts.note(signum)
             raise KeyboardInterrupt
         interrupt["asked"] = True
+        interrupts.note(signum, stop=False)  # (which signal, for the command's message; the step goes on)
         # (a notice, on stderr with the bar and the command's other notices: stdout holds results, as the AEE lines)
-        bar.write("interrupted: finishing this step and writing a checkpoint (Ctrl-C again to stop at once)",
+        bar.write("terminated (SIGTERM): finishing this step and writing a checkpoint (another SIGTERM or a Ctrl-C "
+                  "stops at once)" if signum == signal.SIGTERM else
+                  "interrupted: finishing this step and writing a checkpoint (Ctrl-C again to stop at once)",
                   file=sys.stderr)
 
-    # (not where Ctrl-C is ignored, as for a background job of a shell, or outside the main thread)
-    main_thread = (threading.current_thread() is threading.main_thread()
-                   and signal.getsignal(signal.SIGINT) is not signal.SIG_IGN)
-    previous = signal.signal(signal.SIGINT, ask_to_stop) if main_thread else None
+    # (not where a signal is ignored, as Ctrl-C for a background job of a shell, or outside the main thread)
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = {signum: signal.signal(signum, ask_to_stop) for signum in interrupts.STOP_SIGNALS
+                if main_thread and signal.getsignal(signum) is not signal.SIG_IGN}
     try:
         if resume and 0 < step < config.steps and step % config.checkpoint_every == 0:
             # a periodic checkpoint whose validation never ran (a Ctrl-C during that step, or the validation
@@ -1330,8 +1336,10 @@ def _run_training(config, run_dir: Path, ckpt: dict | None, model: torch.nn.Modu
                             f"({_last_good(ckpt_path)}); continue it with resume=True (--resume), with fewer "
                             "num_workers where memory ran out (a resume may change them)") from exc
     finally:
-        if main_thread:
-            signal.signal(signal.SIGINT, previous if previous is not None else signal.default_int_handler)
+        for signum, handler in previous.items():
+            if handler is None:  # (a handler not set from Python)
+                handler = signal.default_int_handler if signum == signal.SIGINT else signal.SIG_DFL
+            signal.signal(signum, handler)
         fh.close()
         bar.close()
         if board is not None:

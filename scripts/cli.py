@@ -2452,8 +2452,8 @@ _INTERRUPTED = {
     "solve": "finished windows are kept, run again with --resume to continue",
     "evaluate": "finished windows are kept, run again with --resume to continue",
     "predict": "finished windows are kept, run again with --resume to continue",
-    "train": "the run's checkpoint is kept (of the step under way at the first Ctrl-C; after a second one, the "
-             "last of every checkpoint_every steps), run again with --resume to continue from it",
+    "train": "the run's checkpoint is kept (of the step under way at the first Ctrl-C or SIGTERM; after a second "
+             "one, the last of every checkpoint_every steps), run again with --resume to continue from it",
     "demo": "the simulated sequences finished so far are cached; a rerun redoes the results",
     None: "nothing was written (the output is written whole, at the end)",
 }

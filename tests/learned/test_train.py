@@ -315,6 +315,50 @@ def test_ctrl_c_finishes_the_step_checkpoints_it_and_resumes_exactly(straight, s
     assert _rows(tmp_path / "metrics.csv") == _rows(run / "metrics.csv")
 
 
+def test_a_sigterm_finishes_the_step_checkpoints_it_and_is_named(straight, sim_file, tmp_path, monkeypatch, capsys):
+    # a batch system's time limit (SIGTERM, then SIGKILL after a grace period): as the first Ctrl-C, the step under
+    # way finishes and its checkpoint is written; the command line (cmax.interrupts.recording) is told which signal
+    from cmax import interrupts
+
+    summary, run = straight
+
+    def sigterm(out):
+        os.kill(os.getpid(), signal.SIGTERM)  # in the middle of step 2
+        return out
+
+    real = _hook_loss(monkeypatch, 2, sigterm)
+
+    def unhandled(signum, frame):  # (a SIGTERM that reached this would end the test run, not fail a test)
+        raise AssertionError("the SIGTERM reached the handler outside the command")
+
+    outer = signal.signal(signal.SIGTERM, unhandled)
+    try:
+        with interrupts.recording():
+            with pytest.raises(KeyboardInterrupt):
+                train(CFG, sim_file, tmp_path, progress=False)
+            assert signal.getsignal(signal.SIGTERM) is interrupts._handler  # the handler is given back
+        assert interrupts.last_signal() == signal.SIGTERM
+    finally:
+        signal.signal(signal.SIGTERM, outer)
+    assert load_checkpoint(tmp_path / "checkpoint.pt")["step"] == 2  # step 2 finished; checkpoint_every is 3
+    assert "terminated (SIGTERM): finishing this step and writing a checkpoint" in capsys.readouterr().err
+    monkeypatch.setattr(train_mod, "_loss_fn", real)
+    resumed = train(CFG, sim_file, tmp_path, resume=True, progress=False)
+    assert resumed["start_step"] == 2 and resumed["losses"] == summary["losses"][2:]
+
+
+def test_data_loading_workers_leave_ctrl_c_and_sigterm_to_the_trainer():
+    # a terminal's Ctrl-C and a batch system's SIGTERM reach every process of the job: a worker that died of one
+    # would turn the trainer's orderly stop (the step's checkpoint) into "a data-loading worker died"
+    outer = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        train_mod._ignore_sigint(0)
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN and signal.getsignal(signal.SIGTERM) is signal.SIG_IGN
+    finally:
+        for s, handler in outer.items():
+            signal.signal(s, handler)
+
+
 _HOLD_LOCK = """
 import fcntl, os, sys, time
 fd = os.open(sys.argv[1], os.O_RDWR | os.O_CREAT)
