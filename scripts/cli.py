@@ -79,7 +79,7 @@ from pathlib import Path
 import numpy as np
 
 from cmax import interrupts
-from cmax.atomic import DISK_FULL
+from cmax.atomic import DISK_FULL, read_only
 from cmax.driver import (
     DriverError,
     InMemorySource,
@@ -1463,13 +1463,28 @@ def _run_tables(args) -> int:
 
 # -- simulate -------------------------------------------------------------------------------------------
 
-def _no_file_above(path, option: str) -> None:
-    """Refuse an output path below an existing file (``/etc/passwd/x``): no folder can be made there."""
-    for above in Path(path).absolute().parents:
+def _no_file_above(path, option: str, folder: bool = False) -> None:
+    """Refuse an output path below an existing file (``/etc/passwd/x``): no folder can be made there; and one whose
+    nearest existing folder (``path`` itself for an output ``folder`` that exists) this user cannot write in (no
+    permission, a read-only file system), said before any work and naming the option, not later as a
+    "Permission denied" of a temporary file's name."""
+    target = Path(path).absolute()
+    for above in ([target] if folder else []) + list(target.parents):
         if above.exists():
             if not above.is_dir():
                 raise CliError(f"{option} {path}: {above} is a file, so no folder can be made there")
+            if not _can_write_in(above):
+                why = ("its file system is mounted read-only" if read_only(above) else
+                       "no permission to create files there")
+                raise CliError(f"{option} {path}: cannot write in {above} ({why}); choose another {option}")
             return
+
+
+def _can_write_in(folder: Path) -> bool:
+    """Whether this process may create files in ``folder`` (write and search permission, by its effective ids
+    where the OS tells; a read-only mount denies it too)."""
+    effective = os.access in os.supports_effective_ids
+    return os.access(folder, os.W_OK | os.X_OK, effective_ids=effective)
 
 
 def _out_file(path, option: str = "--out", example: str = "result.h5") -> None:
@@ -1497,7 +1512,7 @@ def _out_folder(path, option: str = "--out") -> None:
         return
     if Path(path).exists() and not Path(path).is_dir():
         raise CliError(f"{option} {path} is a file; name a folder to write into")
-    _no_file_above(path, option)
+    _no_file_above(path, option, folder=True)
 
 
 def _refuse_in_use(out, command: str) -> None:

@@ -844,7 +844,8 @@ def test_running_out_of_memory_in_training_advises_what_a_resume_allows(tmp_path
 
 def test_an_output_file_system_that_cannot_be_written_is_said_so(tmp_path, capsys, monkeypatch):
     """A read-only mount is refused as such, before any window (it was "the disk has 0 GB free"); on a virtual
-    file system (no size: /proc) the free space is not checked, and the folder that cannot be made is named."""
+    file system (no size: /proc) the free space is not checked, and the folder that cannot be written in is named
+    with the option, before anything is read."""
     import errno
     from types import SimpleNamespace
 
@@ -860,8 +861,9 @@ def test_an_output_file_system_that_cannot_be_written_is_said_so(tmp_path, capsy
     monkeypatch.undo()
     if Path("/proc/self").is_dir():
         rc, _, err = _run(capsys, src, "--out", "/proc/self/r.h5")
-        assert rc == 2 and "GB free" not in err and err.startswith(
-            "cmax: error: [Errno 2] /proc/self/r.h5.parts: the run's parts folder cannot be made there"), err
+        assert rc == 2 and "GB free" not in err and err == (
+            "cmax: error: --out /proc/self/r.h5: cannot write in /proc/self (no permission to create files there); "
+            "choose another --out\n"), err
 
 
 def test_real_recording_every_window_with_min_window_events(tmp_path, capsys):

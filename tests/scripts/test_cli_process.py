@@ -99,3 +99,56 @@ def test_a_solve_worker_ends_by_sigterm(tmp_path):
                 assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
     finally:
         signal.signal(signal.SIGTERM, outer)
+
+
+# commands run as a user who may not write in the folder (root: switched to nobody once the modules are loaded, as
+# root may write anywhere); argv[1]: the command lines, as JSON; prints each one's status and stderr, as JSON
+_AS_OTHER_USER = """
+import contextlib, io, json, os, sys
+from scripts import cli
+import eval.simulator, eval.simulator.simulate, learned.train  # (the modules it needs, read while they can be)
+import encodings.cp437, encodings.idna, multiprocessing.synchronize
+if os.geteuid() == 0:
+    os.setgid(65534)
+    os.setuid(65534)
+answers = []
+for argv in json.loads(sys.argv[1]):
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        rc = cli.main(argv)
+    answers.append([rc, err.getvalue()])
+print(json.dumps(answers))
+"""
+
+
+def test_an_output_where_the_user_cannot_write_is_named_before_any_work():
+    import json
+    import os
+    import shutil
+    import tempfile
+
+    # (a folder of its own under the system's temporary folder: pytest's are private to the user running it)
+    tmp_path = Path(tempfile.mkdtemp(prefix="cmax-test-"))
+    tmp_path.chmod(0o755)
+    npz = _events_npz(tmp_path / "ev.npz")
+    npz.chmod(0o644)
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o555)
+    try:
+        cases = [(["solve", str(npz), "--out", str(locked / "r.h5")], "--out", locked / "r.h5"),
+                 (["solve", str(npz), "--out", str(locked / "deeper" / "r.h5")], "--out", locked / "deeper" / "r.h5"),
+                 (["solve", str(npz), "--out", str(tmp_path / "r.h5"), "--figure", str(locked / "f.png")], "--figure",
+                  locked / "f.png"),
+                 (["simulate", "indoor_flying", "--duration", "0.1", "--out", str(locked)], "--out", locked),
+                 (["tables", str(tmp_path), "--out", str(locked / "t.md")], "--out", locked / "t.md")]
+        done = subprocess.run([sys.executable, "-c", _AS_OTHER_USER, json.dumps([c[0] for c in cases])], cwd=ROOT,
+                              capture_output=True, text=True, timeout=300)
+        assert done.returncode == 0, done.stderr
+        for (argv, option, shown), (rc, err) in zip(cases, json.loads(done.stdout), strict=True):
+            assert rc == 2 and err == (f"cmax: error: {option} {shown}: cannot write in {locked} (no permission "
+                                       f"to create files there); choose another {option}\n"), (argv, err)
+        assert os.listdir(locked) == []
+    finally:
+        locked.chmod(0o755)
+        shutil.rmtree(tmp_path)
