@@ -1661,7 +1661,9 @@ def _add_train(p: argparse.ArgumentParser) -> None:
                         "quarter width (width = \"full\" is the paper's network), or with --resume the run's own "
                         "config.json")
     p.add_argument("--resume", action="store_true", help="continue the run in RUN_DIR exactly")
-    p.add_argument("--steps", type=int, default=None, metavar="N", help="total optimiser steps (overrides the config)")
+    p.add_argument("--steps", type=int, default=None, metavar="N",
+                   help="total optimiser steps, the run's from step 0 (overrides the config's steps; default: the "
+                        "config's, TrainConfig's 10000 where it gives none; with --resume the run's own)")
     p.add_argument("--model", choices=("flow", "egodepth"), default="flow",
                    help="flow: the flow network (default); egodepth: the egomotion + depth network on both cameras "
                         "(EgoDepthConfig fields in --config; needs the stereo calibration)")
@@ -2146,7 +2148,8 @@ def _add_trajectory(p: argparse.ArgumentParser) -> None:
                         "append :gt to rescale a monocular result's translations to the GT lengths "
                         "(LABEL=FILE:gt)")
     p.add_argument("--out", required=True, metavar="FIG.png", help="figure to write (.png)")
-    p.add_argument("--title", default=None, help="figure title")
+    p.add_argument("--title", default=None, help="figure title, before the end-point errors the title line always "
+                   "gives (default: none)")
     p.add_argument("--no-name-check", action="store_true",
                    help="do not require the GT file and each result's source file to name one sequence")
 
@@ -2542,7 +2545,8 @@ def _format_warning(message, category, filename, lineno, line=None) -> str:
     return f"cmax: warning: {' '.join(str(message).split())}\n"
 
 
-_NO_PROGRESS_HELP = "no progress bars (drawn on a terminal only; CMAX_PROGRESS=1 draws them anywhere)"
+_NO_PROGRESS_HELP = ("no progress bars (default: drawn where stderr is a terminal only; CMAX_PROGRESS=1 draws them "
+                     "anywhere, CMAX_PROGRESS=0 nowhere)")
 
 
 def _progress_wanted() -> bool:

@@ -191,6 +191,18 @@ def test_help_says_the_defaults_the_readme_states(capsys, monkeypatch):
     assert re.search(r"\n  --format \{markdown,latex\}\s+the tables' format: markdown \(default\) or latex\n", out), out
 
 
+
+def test_help_gives_the_default_of_steps_title_and_progress(capsys, monkeypatch):
+    """``train --steps`` says its default (the config's, TrainConfig's own where the config gives none), ``trajectory
+    --title`` what it is by default, and ``--no-progress`` both settings of CMAX_PROGRESS."""
+    from learned.train import TrainConfig
+
+    flat = " ".join(_help(capsys, monkeypatch, "train").split())
+    assert f"default: the config's, TrainConfig's {TrainConfig.steps} where it gives none" in flat, flat
+    assert "CMAX_PROGRESS=1 draws them anywhere, CMAX_PROGRESS=0 nowhere" in flat
+    flat = " ".join(_help(capsys, monkeypatch, "trajectory").split())
+    assert "--title TITLE figure title, before the end-point errors the title line always gives (default: none)" in flat
+
 def test_warnings_print_as_one_line(tmp_path, capsys, monkeypatch):
     """A warning raised under a command prints as ``cmax: warning: ...``, without Python's source line; the
     default format is restored afterwards."""
