@@ -533,9 +533,30 @@ def _with_run_settings(attrs: dict, min_events: int, min_window_events: int) -> 
 
 def _normalised(obj):
     try:
-        return json.loads(json.dumps(to_jsonable(obj), sort_keys=True))
+        normal = json.loads(json.dumps(to_jsonable(obj), sort_keys=True))
     except ResultFileError as exc:
         raise DriverError(f"attrs: {exc}") from exc
+    _require_utf8(normal)
+    return normal
+
+
+def _require_utf8(obj, key: str = "") -> None:
+    """DriverError, before any window, where a setting's text is not UTF-8 (a file name in another encoding, which
+    Python hands on as lone surrogates): the result file's HDF5 attributes cannot hold it, and the run would fail
+    only when it assembles the result, after its last window."""
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            _require_utf8(v, f"{key}.{k}" if key else str(k))
+    elif isinstance(obj, list):
+        for i, v in enumerate(obj):
+            _require_utf8(v, f"{key}[{i}]")
+    elif isinstance(obj, str):
+        try:
+            obj.encode("utf-8")
+        except UnicodeEncodeError:
+            shown = obj.encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace")
+            raise DriverError(f"{key} {shown}: not UTF-8 text (a file name in another encoding?), which the result "
+                              "file cannot record; rename it (or link it) to a UTF-8 name") from None
 
 
 def _differences(a, b, prefix: str = "") -> list[str]:

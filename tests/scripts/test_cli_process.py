@@ -152,3 +152,23 @@ def test_an_output_where_the_user_cannot_write_is_named_before_any_work():
     finally:
         locked.chmod(0o755)
         shutil.rmtree(tmp_path)
+
+
+def test_an_input_whose_name_is_not_utf8_is_refused_before_any_window(tmp_path, capsys):
+    # a Latin-1 file name (b"\xff"): Python hands it on as a lone surrogate, which the result file's HDF5 attributes
+    # (source_file) cannot hold; the run solved every window, then failed with a traceback assembling the result
+    import os
+
+    from scripts.cli import main
+
+    npz = _events_npz(tmp_path / os.fsdecode(b"ev\xff.npz"))
+    out = tmp_path / "r.h5"
+    rc = main(["solve", str(npz), "--out", str(out), "--window-ms", "20", "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 2 and err == (f"cmax: error: source_file {tmp_path}/ev\\xff.npz: not UTF-8 text (a file name in "
+                               "another encoding?), which the result file cannot record; rename it (or link it) to a "
+                               "UTF-8 name\n"), err
+    assert not out.exists() and not out.with_name("r.h5.parts").exists()
+    os.link(npz, tmp_path / "ev.npz")  # as the message says
+    rc = main(["solve", str(tmp_path / "ev.npz"), "--out", str(out), "--window-ms", "20", "--no-progress"])
+    assert rc == 0 and read_result(out).status == ("ok",) * 6
