@@ -2545,6 +2545,31 @@ def _format_warning(message, category, filename, lineno, line=None) -> str:
     return f"cmax: warning: {' '.join(str(message).split())}\n"
 
 
+#: Python's own printing of a warning (``warnings._showwarnmsg_impl``), as the module has it before a recording
+#: ``catch_warnings`` (pytest's, ``pytest.warns``) or an application embedding cmax replaces it
+_PYTHON_SHOWWARNMSG = getattr(warnings, "_showwarnmsg_impl", None)
+
+
+def _warnings_printed_by_python() -> bool:
+    """Whether warnings are printed by Python's own code now (neither recorded nor handled by a ``showwarning`` of
+    someone else's): only then does :func:`main` print them itself, through :func:`_show_warning`."""
+    return (_PYTHON_SHOWWARNMSG is not None and getattr(warnings, "_showwarnmsg_impl", None) is _PYTHON_SHOWWARNMSG
+            and warnings.showwarning is getattr(warnings, "_showwarning_orig", None))
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """Print a warning (as :func:`_format_warning` says) on stderr through tqdm, which takes a progress bar
+    drawn there off its line first and draws it again below: printed as it was, a warning raised while a bar
+    was drawn (a window's, during ``cmax solve`` or ``cmax evaluate``) went on the bar's own line, after its text."""
+    text = warnings.formatwarning(message, category, filename, lineno, line)
+    if file is not None and file is not sys.stderr:
+        file.write(text)
+        return
+    from tqdm import tqdm
+
+    tqdm.write(text.rstrip("\n"), file=sys.stderr)
+
+
 _NO_PROGRESS_HELP = ("no progress bars (default: drawn where stderr is a terminal only; CMAX_PROGRESS=1 draws them "
                      "anywhere, CMAX_PROGRESS=0 nowhere)")
 
@@ -2577,8 +2602,10 @@ def main(argv: list[str] | None = None, *, nested: bool = False) -> int:
         return 2
     if getattr(args, "no_progress", True) is False and not _progress_wanted():
         args.no_progress = True  # stderr is a log file or a pipe: the bars' carriage-return frames would fill it
-    default_format = warnings.formatwarning
+    default_format, default_show = warnings.formatwarning, warnings.showwarning
     warnings.formatwarning = _format_warning
+    if _warnings_printed_by_python():
+        warnings.showwarning = _show_warning
     try:
         with contextlib.nullcontext() if nested else interrupts.recording():
             return int(args.run(args))
@@ -2613,7 +2640,7 @@ def main(argv: list[str] | None = None, *, nested: bool = False) -> int:
             raise KeyboardInterrupt from exc
         return _stopped(args)
     finally:
-        warnings.formatwarning = default_format
+        warnings.formatwarning, warnings.showwarning = default_format, default_show
 
 
 if __name__ == "__main__":

@@ -172,3 +172,32 @@ def test_an_input_whose_name_is_not_utf8_is_refused_before_any_window(tmp_path, 
     os.link(npz, tmp_path / "ev.npz")  # as the message says
     rc = main(["solve", str(tmp_path / "ev.npz"), "--out", str(out), "--window-ms", "20", "--no-progress"])
     assert rc == 0 and read_result(out).status == ("ok",) * 6
+
+
+# a stand-in command that draws a bar on stderr (as `cmax solve` on a terminal) and warns while it is drawn
+_WARN_DURING_A_BAR = """
+import sys, warnings
+from tqdm import tqdm
+from scripts import cli
+def run(args):
+    with tqdm(total=3, desc="cmax solve", unit="window", file=sys.stderr, mininterval=0) as bar:
+        bar.update(1)
+        warnings.warn("window 1: computing it again", UserWarning, stacklevel=1)
+        bar.update(2)
+    return 0
+cli.COMMANDS = [(n, h, a, run if n == "tables" else r) for n, h, a, r in cli.COMMANDS]
+status = cli.main(["tables", "unused"])
+assert warnings.showwarning is warnings._showwarning_orig  # given back
+sys.exit(status)
+"""
+
+
+def test_a_warning_during_a_progress_bar_goes_on_a_line_of_its_own():
+    # the bar is taken off its line first (the warning was printed after the bar's text, "...window/s]cmax: warning:
+    # ...") and drawn again after it. (A process of its own: pytest records the warnings of a test)
+    done = subprocess.run([sys.executable, "-c", _WARN_DURING_A_BAR], cwd=ROOT, capture_output=True, timeout=120)
+    err = done.stderr.decode()  # (bytes: text=True would turn the bar's carriage returns into newlines)
+    assert done.returncode == 0, err
+    at = err.index("cmax: warning: window 1: computing it again\n")
+    assert err[at - 1] == "\r" and err[:at].rstrip("\r ").endswith("window/s]"), repr(err)  # the bar's line cleared
+    assert "3/3" in err[at:]  # the bar drawn again below it
