@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from cmax.result_file import read_result
 
@@ -121,8 +122,22 @@ print(json.dumps(answers))
 """
 
 
+def _others_may_read(path: Path) -> bool:
+    """Whether a user of no group of the owner's may read ``path`` (every folder above it traversable)."""
+    import stat
+
+    path = path.resolve()
+    return bool(path.stat().st_mode & stat.S_IROTH) and all(p.stat().st_mode & stat.S_IXOTH for p in path.parents)
+
+
 def test_an_output_where_the_user_cannot_write_is_named_before_any_work():
     import json
+    import os
+
+    if os.geteuid() == 0 and not all(_others_may_read(p) for p in (ROOT, Path(sys.prefix), Path(np.__file__).parent)):
+        # (root may write anywhere, so the commands run as nobody, who must then read the checkout and the
+        # environment: a checkout under /root, say, is private to root)
+        pytest.skip("running as root, with the checkout or the environment unreadable by user nobody")
     import os
     import shutil
     import tempfile
