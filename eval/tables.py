@@ -566,11 +566,14 @@ _RENAME = ("; give the evaluations different method names (`cmax evaluate --meth
            "the metrics file's 'method'), or pass only one of them")
 
 
-def _protocol_label(protocol) -> str | None:
+def _protocol_label(protocol, named: dict | None = None) -> str | None:
     """A metrics file's flow protocol as the tables name it: its ``name`` where its settings are that preset's
     (:data:`eval.protocols.PROTOCOLS`) or not recorded (a file written by hand), else the name and the settings
     that differ. ``get_protocol(name, **overrides)`` keeps the preset's name: a "standard" without the event mask
-    was tabulated as "standard", beside (and never refused as mixed with) the preset's."""
+    was tabulated as "standard", beside (and never refused as mixed with) the preset's. A name of no preset
+    (``cmax evaluate --protocol-set``'s ``standard+event_mask=uint8``, or a ``name=`` of the user's) is the
+    label of the settings it is first seen with in ``named`` ({name: settings}, filled as the files are read);
+    under other settings it is named with those that differ from them."""
     from eval.protocols import PROTOCOLS
 
     if not isinstance(protocol, dict) or not protocol.get("name"):
@@ -579,13 +582,13 @@ def _protocol_label(protocol) -> str | None:
     preset = PROTOCOLS.get(name)
     settings = {k: v for k, v in protocol.items() if k != "name"}
     if preset is None:
-        changed = settings
+        ref = settings if named is None else named.setdefault(name, settings)
     else:
         ref = json.loads(json.dumps(preset.to_dict()))
-        changed = {k: v for k, v in settings.items() if ref.get(k, v) != v}
+    changed = {k: v for k, v in settings.items() if ref.get(k, v) != v}
     if not changed:
         return name
-    return f"{name} ({'settings' if preset is None else 'changed'}: " + ", ".join(
+    return f"{name} ({'changed' if preset is not None else 'other settings'}: " + ", ".join(
         f"{k}={v!r}" for k, v in sorted(changed.items())) + ")"
 
 
@@ -666,6 +669,7 @@ def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Resu
     depth: dict[str, DepthRow] = {}
     seen: dict[tuple, Path] = {}
     protocols: dict[str, Path] = {}
+    named_protocols: dict[str, dict] = {}  # (a protocol name of no preset: the settings it was first read with)
     norm_from: dict[str, Path] = {}  # (the file each egomotion row's ARRE norm was first read from)
     section_from: dict[str, dict[str, Path]] = {}  # {sequence: {part scored: the first file that scored it}}
     for path in files:
@@ -696,7 +700,7 @@ def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Resu
                 if key in seen:
                     raise TableError(f"{path}: {method} / {seq} / dt={dt} already given by {seen[key]}{_RENAME}")
                 seen[key] = path
-                proto = _protocol_label(data.get("protocol"))
+                proto = _protocol_label(data.get("protocol"), named_protocols)
                 if proto:
                     protocols.setdefault(proto, path)
                 row = flow.setdefault(method, FlowRow(method, protocol=proto))
@@ -720,7 +724,8 @@ def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Resu
                     raise TableError(f"{path}: {method} / {seq} / dt={dt} already given by {seen[key]}{_RENAME}")
                 seen[key] = path
                 counts = data["flow_not_evaluated"].get("status_counts") or {}
-                row = flow.setdefault(method, FlowRow(method, protocol=_protocol_label(data.get("protocol"))))
+                proto = _protocol_label(data.get("protocol"), named_protocols)
+                row = flow.setdefault(method, FlowRow(method, protocol=proto))
                 row.section[seq] = section
                 if data_file is not None:
                     row.data_file[seq] = str(data_file)

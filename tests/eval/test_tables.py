@@ -1,5 +1,6 @@
 """Result tables: layout, published rows, loading metrics.json folders, and conflicts."""
 
+import dataclasses
 import json
 
 import pytest
@@ -556,3 +557,24 @@ def test_a_protocol_changed_from_its_preset_is_not_tabulated_as_the_preset(tmp_p
         load_results([tmp_path / "a", tmp_path / "b"])
     text = flow_table(load_results([tmp_path], allow_mixed_protocols=True).flow, sequences=["sim_a"])
     assert "Protocol: standard, standard (changed: event_mask='none')." in text
+
+
+def test_a_protocol_of_its_own_name_is_labelled_by_it_and_told_apart_under_other_settings(tmp_path):
+    """A name of no preset (``cmax evaluate --protocol-set``'s) labels the table by itself, not with every one of
+    its settings; two files that give the name to different settings are refused as mixed, the second named
+    with what differs."""
+    from eval.protocols import get_protocol
+
+    def proto(**kw):
+        return json.loads(json.dumps(dataclasses.replace(get_protocol("standard"), **kw).to_dict()))
+
+    uint8 = proto(name="standard+event_mask=uint8", event_mask="uint8")
+    write(tmp_path / "a", **dict(flow_entry("sim_a", 1, 0.6, 0.1, method="patch"), protocol=uint8))
+    write(tmp_path / "b", **dict(flow_entry("sim_a", 1, 0.4, 0.1, method="net"), protocol=uint8))
+    text = flow_table(load_results([tmp_path / "a", tmp_path / "b"]).flow, sequences=["sim_a"])
+    assert "Protocol: standard+event_mask=uint8." in text
+    other = proto(name="standard+event_mask=uint8", event_mask="uint8", outlier_px=5.0)
+    write(tmp_path / "c", **dict(flow_entry("sim_a", 1, 0.5, 0.1, method="other"), protocol=other))
+    with pytest.raises(TableError, match=r"different protocols: standard\+event_mask=uint8 \(.*a.metrics.json\), "
+                                         r"standard\+event_mask=uint8 \(other settings: outlier_px=5.0\)"):
+        load_results([tmp_path / "a", tmp_path / "c"])
