@@ -26,6 +26,7 @@ number in the table is the file's own).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from collections.abc import Iterable, Sequence
@@ -665,11 +666,13 @@ def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Resu
         else:
             raise TableError(f"{d}: not a folder or a metrics.json file")
     flow: dict[str, FlowRow] = {}
-    ego: dict[str, EgomotionRow] = {}
-    depth: dict[str, DepthRow] = {}
+    # (keyed by (method, dt): a method's dt = 1 and dt = 4 results of one sequence are two rows, see _rows_by_method)
+    ego: dict[tuple, EgomotionRow] = {}
+    depth: dict[tuple, DepthRow] = {}
     seen: dict[tuple, Path] = {}
     protocols: dict[str, Path] = {}
     named_protocols: dict[str, dict] = {}  # (a protocol name of no preset: the settings it was first read with)
+    method_norm: dict[str, str | None] = {}  # (the ARRE norm each method's first egomotion file states)
     norm_from: dict[str, Path] = {}  # (the file each egomotion row's ARRE norm was first read from)
     section_from: dict[str, dict[str, Path]] = {}  # {sequence: {part scored: the first file that scored it}}
     for path in files:
@@ -735,21 +738,25 @@ def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Resu
             rotation_only = "egomotion" not in data and (data.get("rotation") or {}).get("arre_rad") is not None
             if "egomotion" in data or rotation_only:
                 e = data["egomotion"] if not rotation_only else data["rotation"]
-                key = ("ego", method, seq)
+                ego_dt = None if data.get("dt") is None else _number(data["dt"], "dt", integer=True)
+                key = ("ego", method, seq, ego_dt)
                 if key in seen:
-                    raise TableError(f"{path}: egomotion of {method} / {seq} already given by {seen[key]}{_RENAME}")
+                    raise TableError(f"{path}: egomotion of {method} / {seq}"
+                                     + ("" if ego_dt is None else f" / dt={ego_dt}")
+                                     + f" already given by {seen[key]}{_RENAME}")
                 seen[key] = path
                 norm = e.get("arre_norm")
-                row_e = ego.setdefault(method, EgomotionRow(method, arre_norm=norm))
+                row_e = ego.setdefault((method, ego_dt), EgomotionRow(method, arre_norm=norm))
                 row_e.section[seq] = section
                 if data_file is not None:
                     row_e.data_file[seq] = str(data_file)
                 # a row's ARRE cells share the one norm its caption states (that of the first file read was
                 # stated for all: a later file's frobenius ARRE, sqrt(2) x the angle, was labelled an angle)
                 first = norm_from.setdefault(method, path)
-                if norm != row_e.arre_norm:
+                first_norm = method_norm.setdefault(method, norm)  # (a method's rows at each dt may be one row)
+                if norm != first_norm:
                     raise TableError(f"{path}: egomotion of {method} / {seq} states {_norm_said(norm)}, while "
-                                     f"{first} states {_norm_said(row_e.arre_norm)}; a row's ARRE is in one norm "
+                                     f"{first} states {_norm_said(first_norm)}; a row's ARRE is in one norm "
                                      "(a frobenius ARRE is sqrt(2) x the angle's): re-evaluate both with one cmax "
                                      "evaluate (it writes 'angle'), state the norm in the metrics file's "
                                      "egomotion/arre_norm, or give the evaluations different method names "
@@ -769,11 +776,14 @@ def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Resu
                                  else e["n_windows"])
                     row_e.coverage[seq] = (scored, total)
             if "depth" in data:
-                key = ("depth", method, seq)
+                depth_dt = None if data.get("dt") is None else _number(data["dt"], "dt", integer=True)
+                key = ("depth", method, seq, depth_dt)
                 if key in seen:
-                    raise TableError(f"{path}: depth of {method} / {seq} already given by {seen[key]}{_RENAME}")
+                    raise TableError(f"{path}: depth of {method} / {seq}"
+                                     + ("" if depth_dt is None else f" / dt={depth_dt}")
+                                     + f" already given by {seen[key]}{_RENAME}")
                 seen[key] = path
-                row_d = depth.setdefault(method, DepthRow(method))
+                row_d = depth.setdefault((method, depth_dt), DepthRow(method))
                 row_d.section[seq] = section
                 if data_file is not None:
                     row_d.data_file[seq] = str(data_file)
@@ -810,7 +820,32 @@ def load_results(dirs: Iterable, *, allow_mixed_protocols: bool = False) -> Resu
                          "evaluate them alike (cmax evaluate with or without --all-windows) or pass "
                          "allow_mixed_protocols (`cmax tables --allow-mixed-protocols`; the caption then says "
                          "which method scored which)")
-    return Results(list(flow.values()), list(ego.values()), list(depth.values()))
+    return Results(list(flow.values()), _rows_by_method(ego), _rows_by_method(depth))
+
+
+def _rows_by_method(parts: dict) -> list:
+    """The egomotion or depth rows of ``parts`` ({(method, dt): row}): one row per method where its results at each
+    dt are of different sequences (the demo's stereo row: dt = 1 on one drive, dt = 4 on the others; the caption
+    states each sequence's dt), else a row per dt, labelled ``METHOD (dt = N)``: a method's dt = 1 and dt = 4
+    results of one sequence (they were refused as given twice)."""
+    by_method: dict[str, list] = {}
+    for (method, dt), row in parts.items():
+        by_method.setdefault(method, []).append((dt, row))
+    rows = []
+    for method, items in by_method.items():
+        seqs = [set(row.results) for _, row in items]
+        if len(items) > 1 and sum(len(s) for s in seqs) != len(set().union(*seqs)):
+            for dt, row in items:
+                row.method = f"{method} (dt = {'?' if dt is None else dt})"
+                rows.append(row)
+            continue
+        first = items[0][1]
+        for _, row in items[1:]:
+            for f in dataclasses.fields(row):
+                if isinstance(getattr(row, f.name), dict):
+                    getattr(first, f.name).update(getattr(row, f.name))
+        rows.append(first)
+    return rows
 
 
 def tables_from_dirs(dirs: Iterable, fmt: str = "markdown", include_published: bool = False, *,

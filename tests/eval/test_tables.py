@@ -578,3 +578,29 @@ def test_a_protocol_of_its_own_name_is_labelled_by_it_and_told_apart_under_other
     with pytest.raises(TableError, match=r"different protocols: standard\+event_mask=uint8 \(.*a.metrics.json\), "
                                          r"standard\+event_mask=uint8 \(other settings: outlier_px=5.0\)"):
         load_results([tmp_path / "a", tmp_path / "c"])
+
+
+def test_a_methods_egomotion_and_depth_at_two_dts_of_one_sequence_are_two_rows(tmp_path):
+    """A method's dt = 1 and dt = 4 egomotion (and depth) of one sequence were refused as given twice, though the
+    flow table has a block per dt; they are now a row per dt, labelled with it. At two dts on different sequences
+    (the demo's stereo row) they stay one row."""
+    def ego(arpe, depth10):
+        return dict(egomotion={"arpe_deg": arpe, "arre_rad": 0.01, "arre_norm": "angle"},
+                    depth={"10": depth10, "20": 3.0, "30": 4.0})
+
+    write(tmp_path / "a", **flow_entry("sim_a", 1, 0.3, 0.1, method="stereo"), **ego(9.0, 2.0))
+    write(tmp_path / "b", **flow_entry("sim_a", 4, 0.6, 0.1, method="stereo"), **ego(5.0, 1.0))
+    res = load_results([tmp_path])
+    assert sorted(r.method for r in res.egomotion) == ["stereo (dt = 1)", "stereo (dt = 4)"]
+    text = results_tables(res, sequences=["sim_a"])
+    assert "| stereo (dt = 1) | 9.00 | 0.01000 |" in text and "| stereo (dt = 4) | 5.00 | 0.01000 |" in text
+    assert "| stereo (dt = 1) | 2.00 | 3.00 | 4.00 |" in text and "| stereo (dt = 4) | 1.00 | 3.00 | 4.00 |" in text
+    write(tmp_path / "b", **flow_entry("sim_b", 4, 0.6, 0.1, method="stereo"), **ego(5.0, 1.0))
+    res = load_results([tmp_path])
+    assert [r.method for r in res.egomotion] == ["stereo"] and [r.method for r in res.depth] == ["stereo"]
+    assert res.egomotion[0].results == {"sim_a": (9.0, 0.01), "sim_b": (5.0, 0.01)}
+    assert res.egomotion[0].dt == {"sim_a": 1, "sim_b": 4}
+    # the same dt twice is still refused
+    write(tmp_path / "b", **flow_entry("sim_a", 1, 0.6, 0.1, method="stereo"), **ego(5.0, 1.0))
+    with pytest.raises(TableError, match="already given by"):
+        load_results([tmp_path])
