@@ -461,10 +461,15 @@ def describe(path: str | os.PathLike, time_unit: str | None = None) -> dict:
     .npz's unit of t, as ``cmax solve --time-unit`` (None: integers are microseconds, floats seconds)."""
     from cmax.dsec import is_dsec_events, is_dsec_file
     from cmax.events import is_event_text
+    from eval.evaluate import PARTS_DIR
 
     path = Path(path)
     if not path.exists():
         raise InfoError(f"{path}: no such file or folder")
+    if path.is_dir() and path.name == PARTS_DIR and not (path / "metrics.json").is_file():
+        # an evaluation's per-window cache, named itself: the facts of the evaluation folder it belongs to (it was
+        # "a folder without metrics.json ...", though the module docstring names it among the kinds described)
+        return describe(path.parent, time_unit)
     if path.is_dir():
         if (path / "metrics.json").is_file():
             facts = {**_evaluation(path), **_evaluation_in_use(path)}

@@ -523,6 +523,23 @@ def test_an_unfinished_evaluation_counts_no_cut_last_line(tmp_path, capsys):
     assert rc == 0 and "ev: an unfinished evaluation: 2 windows done;" in out, (out, err)
 
 
+def test_an_evaluations_parts_folder_itself_is_described(tmp_path, capsys, files):
+    # the module docstring names ``.evaluate_parts`` among the kinds described; named itself, it was refused as "a
+    # folder without metrics.json ..."; now it is its evaluation folder's: unfinished, or finished (the cache kept)
+    parts = tmp_path / "ev" / ".evaluate_parts"
+    parts.mkdir(parents=True)
+    (parts / "windows.jsonl").write_text('{"k": 0}\n{"k": 1}\n{"k": 2}\n')
+    rc, out, err = cli(capsys, parts)
+    assert rc == 0, err
+    assert out.startswith(f"{tmp_path / 'ev'}: an unfinished evaluation: 3 windows done; run cmax evaluate again "
+                          "with --resume"), out
+    finished = files["eval"] / ".evaluate_parts"
+    assert finished.is_dir()
+    rc, out, err = cli(capsys, finished)
+    assert rc == 0, err
+    assert out.startswith(f"{files['eval']}: evaluation of "), out
+
+
 def test_a_run_under_way_is_not_called_unfinished(tmp_path, capsys):
     # a solve's parts folder and an evaluation's, while another holder has their lock: no "--resume" advice
     from cmax.driver import result_lock
