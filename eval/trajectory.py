@@ -19,8 +19,9 @@ each). Its rotation is the file's angular velocity: zero from a vision solve, th
 * ``scale="gt"``: each translation rescaled to the GT translation's length (a monocular method, whose
   translation is a direction only; the paper's SFMLearner "with GT scale").
 
-:func:`save_trajectory_comparison_figure` draws the GT and any number of estimated trajectories (top
-view x-z, side view x-y, and the distance from the start against time); :func:`compare_trajectories`
+:func:`save_trajectory_comparison_figure` draws the GT and any number of estimated trajectories (the
+world frame's x-y and x-z views, x-y the top view where z is up, as in the simulator's world, and the distance
+from the start against time); :func:`compare_trajectories`
 does both for a GT file and a ``{label: result file}`` mapping.
 """
 
