@@ -90,9 +90,11 @@ Optional depth and egomotion (used when the result file has these extra per-wind
   ``depth_details["gt_key"]``) over pixels with events, at 10/20/30 m
   (:func:`eval.metrics.depth_errors`, MVSEC.md section 5; predictions capped at 30 m, below; a NaN or
   -inf prediction at a pixel scored at a threshold leaves the frame out of that threshold's mean only,
-  counted in ``depth_details["skipped"]["nonfinite_prediction_<c>m"]``). Depth is scored on the windows whose
-  flow is (status ``ok``), and also on those flagged :data:`DEPTH_ONLY_STATUSES` (the stereo solver's
-  ``no_motion_depth``: the camera barely moves, the depth is metric from stereo matching alone);
+  counted in ``depth_details["skipped"]["nonfinite_prediction_<c>m"]``). Depth is scored on the windows the
+  result file gives status ``ok`` inside the evaluated section, whether or not their flow could be scored (a
+  window ``outside_gt``, ``no_pixels`` or ``pred_nonfinite`` still has its depth scored, and its motion; one
+  without events, ``empty_window``, its motion alone), and also on those flagged :data:`DEPTH_ONLY_STATUSES`
+  (the stereo solver's ``no_motion_depth``: the camera barely moves, the depth is metric from stereo matching alone);
   ``depth_details["n_depth_only_windows"]`` counts the latter. An ``inverse_depth`` whose file attribute
   ``inverse_depth_unit`` is not ``1/m`` (the monocular solver's relative one,
   :data:`cmax.result_file.RELATIVE_INVERSE_DEPTH_UNIT`) is scored after a per-window median scale
@@ -113,8 +115,9 @@ Optional depth and egomotion (used when the result file has these extra per-wind
   :func:`eval.metrics.pose_at`):
   ARRE (rotation-angle norm) and, with ``linear_velocity``, ARPE. The ARPE is over the windows where both
   the predicted and the GT translation are nonzero (``arpe_n_windows`` where that is fewer than
-  ``n_windows``); the ARRE is over every window. Without ``linear_velocity``, or with none of its
-  translations scoreable (a zero-translation baseline; a camera that only rotates, then with
+  ``n_windows``); the ARRE is over every window scored (the ``ok`` windows of the depth's rule above that lie
+  inside the GT poses' time span, with finite velocities and GT poses). Without ``linear_velocity``, or with
+  none of its translations scoreable (a zero-translation baseline; a camera that only rotates, then with
   ``arpe_n_windows`` 0), the ``egomotion`` entry is replaced by ``rotation`` (``arre_rad`` only), which the
   tables show with an empty ARPE cell.
 """
