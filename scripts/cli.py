@@ -1251,7 +1251,7 @@ def _add_evaluate(p: argparse.ArgumentParser) -> None:
                    help="replace an earlier evaluation of other inputs in --out (refused without it)")
     p.add_argument("--no-progress", action="store_true", help=_NO_PROGRESS_HELP)
     p.add_argument("--method", default=None, metavar="NAME",
-                   help="row label in tables (default: the result's method attribute)")
+                   help="row label in tables (default: the result's method attribute, else its file name's stem)")
     p.add_argument("--sequence", default=None, metavar="NAME",
                    help="sequence name (default from the data file name, X_data.hdf5 -> X)")
     p.add_argument("--figures", type=int, default=3, metavar="N", help="example windows drawn (default 3)")
