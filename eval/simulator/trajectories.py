@@ -133,8 +133,11 @@ class StillStart(Trajectory):
 
 
 def indoor_trajectory(rng: np.random.Generator, speed_scale: float = 1.0) -> SinusoidTrajectory:
-    """6-DoF flight around (0, 0, 1.4) m: +-0.5 m in x, y, +-0.25 m in z, yaw +-0.35 rad,
-    pitch/roll +-0.12 rad (peak speeds about 1 m/s and 1 rad/s at ``speed_scale`` 1)."""
+    """6-DoF flight from (0, 0, 1.4) m: sine amplitudes 0.5 m in x, y, 0.25 m in z, yaw 0.35 rad, pitch 0.12 rad,
+    roll 0.10 rad (each axis two sines of up to half of it). The motion starts at the base pose (each sine's value at
+    t = 0 subtracted), so the excursion from it reaches about 1.75 times the amplitude: up to 0.87, 0.86, 0.47 m,
+    0.54 rad yaw, 0.19 / 0.18 rad pitch / roll over seeds 0-29; peak speeds about 0.85 m/s and 0.8 rad/s at
+    ``speed_scale`` 1."""
     s = float(speed_scale)
     pos = _sines(rng, [0.5, 0.5, 0.25], 0.1 * s, 0.3 * s)
     rot = _sines(rng, [0.12, 0.35, 0.10], 0.15 * s, 0.45 * s)  # camera x (pitch), y (yaw), z (roll)
@@ -142,8 +145,9 @@ def indoor_trajectory(rng: np.random.Generator, speed_scale: float = 1.0) -> Sin
 
 
 def driving_trajectory(rng: np.random.Generator, speed_mps: float = 8.0) -> SinusoidTrajectory:
-    """Forward drive along +x at ``speed_mps`` at 1.4 m height, a gentle lane weave (+-0.4 m), small
-    pitch/roll bounce; the heading follows the path."""
+    """Forward drive along +x at ``speed_mps`` at 1.4 m height, a gentle lane weave (sine amplitude 0.4 m; up to
+    0.69 m from the start's lane over seeds 0-29, as :func:`indoor_trajectory`'s excursions), small pitch/roll
+    bounce; the heading follows the path."""
     pos = _sines(rng, [0.0, 0.4, 0.02], 0.05, 0.2)
     rot = _sines(rng, [0.01, 0.0, 0.005], 0.5, 1.5)
     return SinusoidTrajectory(np.array([0.0, 0.0, 1.4]), np.array([float(speed_mps), 0.0, 0.0]),
@@ -151,7 +155,9 @@ def driving_trajectory(rng: np.random.Generator, speed_mps: float = 8.0) -> Sinu
 
 
 def rotation_trajectory(rng: np.random.Generator, speed_scale: float = 1.0) -> SinusoidTrajectory:
-    """Pure rotation about the fixed centre (0, 0, 0): +-0.3 rad pitch, +-0.45 rad yaw, +-0.3 rad roll."""
+    """Pure rotation about the fixed centre (0, 0, 0): sine amplitudes 0.3 rad pitch, 0.45 rad yaw, 0.3 rad roll
+    (from the base orientation up to 0.52, 0.77, 0.56 rad over seeds 0-29, as :func:`indoor_trajectory`'s
+    excursions; peak 1.2 rad/s at ``speed_scale`` 1)."""
     s = float(speed_scale)
     rot = _sines(rng, [0.3, 0.45, 0.3], 0.2 * s, 0.5 * s)
     return SinusoidTrajectory(np.zeros(3), np.zeros(3), None, rot)
