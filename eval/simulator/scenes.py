@@ -10,7 +10,7 @@ Builders (deterministic per ``numpy.random.Generator``):
 * :func:`indoor_room` - a textured box room with boxes and panels (indoor_flying-like);
 * :func:`driving_street` - a road with pavements, building facades, parked boxes and poles at many
   depths (outdoor_day-like); its length follows the drive;
-* :func:`rotation_room` - walls and boxes around the origin at 2.5-5 m (for pure rotation);
+* :func:`rotation_room` - walls 3.5-5 m and boxes 2-3 m around the origin (for pure rotation);
 * :func:`add_flashing_lights` - adds lamp panels flashing at 120 Hz to a scene.
 """
 
@@ -200,7 +200,9 @@ def indoor_room(rng: np.random.Generator) -> SceneBuilder:
 
 
 def rotation_room(rng: np.random.Generator) -> SceneBuilder:
-    """Walls and boxes around the origin (camera centre), 2.5-5 m away, floor at z = -1.4."""
+    """Walls around the origin (camera centre) 3.5-5 m away (x = -4 and 5, y = -3.5 and 4 m), floor at z = -1.4,
+    ceiling at z = 2.1, and boxes on the floor whose centres are 2-3 m from the z axis (the camera's depths over
+    seeds 0-4: 1.3-6.7 m)."""
     b = SceneBuilder()
     _add_room_shell(b, (-4.0, -3.5, -1.4), (5.0, 4.0, 2.1), rng, 0.02)
     kw = dict(min_size=3.0, max_size=20.0, density=1.0, contrast=0.6)
