@@ -55,8 +55,9 @@ def evaluate_poses(pred_path: str | os.PathLike, poses_path: str | os.PathLike,
                    out: str | os.PathLike | None = None) -> dict:
     """ARRE (and, for a 6-DoF result, ARPE) of the ``ok`` windows of the result file ``pred_path`` (an
     egomotion method's: ``angular_velocity_rad_per_s``) against the TUM-format camera poses ``poses_path``;
-    written as JSON to ``out`` (atomically) when given. Returns ``{"pred", "poses", "n_windows_ok",
-    "rotation" | "egomotion": {...}, "per_window": {k: ...}}``."""
+    written as JSON to ``out`` (atomically) when given. Returns ``{"pred", "poses", "n_windows", "n_windows_ok",
+    "rotation" | "egomotion": {...}, "per_window": {k: ...}}`` (and ``"notes"`` for a result on rectified
+    events: :func:`eval.evaluate.pose_frame_rotation`)."""
     pred = read_result(pred_path, load_flow=False, lazy_extras=True)  # (the (K, 3) velocities in memory only)
     w = pred.extras.get("angular_velocity_rad_per_s")
     if w is None:
