@@ -45,9 +45,13 @@ Output, in ``out_dir`` (written atomically; nothing half-written):
      "sequence_metrics": {"aee", "outlier_pct", "n_windows", "n_empty", "n_pixels",
                           "n_windows_total", "status_counts", "n_data_frame_windows",
                           "zero_flow_aee", "zero_flow_outlier_pct"},  # absent if no window was scored;
+                                               # n_empty: the windows not scored (any status but ok);
                                                # zero_flow_*: zero flow's scores on the same pixels
                                                # ("zero_flow_note" instead where a --resume met windows
                                                # cached by an earlier version)
+     "flow_not_evaluated": {"n_windows_total", "status_counts", "n_data_frame_windows"},
+                                               # instead of sequence_metrics where no window was scored
+     "notes": ["..."],                          # only where something was not scored or was adjusted
      "windows": [{"k", "frame", "t0_s", "t1_s", "status", "aee", "outlier_pct", "n_pixels",
                   "n_events", "zero_flow_aee", "zero_flow_outlier_pct",  # NaN written as null
                   "arre_rad", "arpe_deg", "gt_rotation_rad", "gt_translation_m"}, ...],
