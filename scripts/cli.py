@@ -2116,7 +2116,7 @@ def _add_demo(p: argparse.ArgumentParser) -> None:
                    "checkout's first run also compiles the numba kernels, several minutes)")
     p.add_argument("--mvsec", default=None, metavar="DIR",
                    help="a real MVSEC folder (outdoor_day1, indoor_flying1-3: <seq>_data.hdf5, <seq>_gt.hdf5, "
-                        "<scene>_calib/) instead of the simulated default")
+                        "<scene>_calib/ or <seq>_calib/) instead of the simulated default")
     p.add_argument("--checkpoint", default=None, metavar="C",
                    help="flow-network checkpoint (default: the one kept in learned/checkpoints/)")
     p.add_argument("--jobs", type=int, default=2, metavar="J", help="solver worker processes (default 2)")
