@@ -14,11 +14,13 @@ Timeline (relative time ``t`` in seconds, absolute = ``t_start_s + t``):
   per sub-step. Noise is added per chunk; events are sorted by time (stable) and times are rounded
   to ``time_resolution_s``.
 * Frames (``image_raw``) at ``frame_rate_hz`` from t = 0: ``uint8(round(255 exp(L)))``.
-* IMU at ``imu_rate_hz`` (left camera frame), written to ``davis/left/imu``: ideal by default; with
+* IMU at ``imu_rate_hz`` (the left camera's frame; with ``lens="mvsec"`` the rectified left camera's, as the
+  poses, the camchain's ``T_cam_imu`` then ``R^T``), written to ``davis/left/imu``: ideal by default; with
   ``gyro_noise_density`` etc. it has Kalibr's noise model (:func:`imu_errors`), whose figures are written to
   ``NAME_calib/imu-NAME.yaml`` in Kalibr's imu.yaml keys (with the constant gyro bias beside them; not
   written for an ideal IMU).
-* GT at ``gt_rate_hz`` from t = 0 (left camera): depth (NaN where no surface), pose ``T_world_cam``
+* GT at ``gt_rate_hz`` from t = 0 (left camera): depth (NaN where no surface), pose ``T_world_cam`` (of the
+  rectified left camera: ``pose_frame`` "rectified"; the pinhole's raw camera is the same)
   (odometry = pose: the simulator's odometry is exact), and ``flow_dist[i]`` = exact displacement of
   the point seen at each pixel at ``ts[i]`` projected with the pose at ``ts[i+1]`` (the last one uses
   the pose one GT period later).
