@@ -101,7 +101,9 @@ Optional depth and egomotion (used when the result file has these extra per-wind
   (the stereo solver's ``no_motion_depth``: the camera barely moves, the depth is metric from stereo matching alone);
   ``depth_details["n_depth_only_windows"]`` counts the latter. An ``inverse_depth`` whose file attribute
   ``inverse_depth_unit`` is not ``1/m`` (the monocular solver's relative one,
-  :data:`cmax.result_file.RELATIVE_INVERSE_DEPTH_UNIT`) is scored after a per-window median scale
+  :data:`cmax.result_file.RELATIVE_INVERSE_DEPTH_UNIT`; a file without the attribute is taken as metric unless
+  its ``method`` is ``egomotion`` or its ``linear_velocity_unit`` a unit vector's,
+  :func:`cmax.result_file.inverse_depth_is_metric`) is scored after a per-window median scale
   alignment (the prediction times the median GT / prediction ratio over the scored pixels), as
   ``depth_scale_aligned``, never as metric ``depth`` (the tables show only the latter). Either is capped at
   the largest threshold, :data:`DEPTH_CAP_M` (an infinite prediction is scored there too);
