@@ -373,6 +373,8 @@ def _evaluation(path: Path) -> dict:
            "pred": m.get("files", {}).get("pred"), "sequence_metrics": plain}
     if isinstance(m.get("egomotion"), dict):
         out["egomotion"] = {k: v for k, v in m["egomotion"].items() if k in ("arpe_deg", "arre_rad", "n_windows")}
+    elif isinstance(m.get("rotation"), dict):  # (a rotation result's ARRE, or an egomotion one without ARPE: unsaid)
+        out["rotation"] = {k: v for k, v in m["rotation"].items() if k in ("arre_rad", "n_windows")}
     if isinstance(m.get("depth"), dict):
         out["depth_error_m"] = dict(m["depth"])
     if isinstance(m.get("depth_scale_aligned"), dict):  # a monocular depth, scored median-scaled
@@ -722,6 +724,8 @@ def format_info(facts: dict) -> list[str]:
                  f"{facts['protocol']}; {facts['pred']})", f"  flow: {fmt(facts['sequence_metrics'])}"]
         if "egomotion" in facts:
             lines.append(f"  egomotion: {fmt(facts['egomotion'])}")
+        if "rotation" in facts:
+            lines.append(f"  rotation: {fmt(facts['rotation'])}")
         if "depth_error_m" in facts:
             at = ", ".join(f"{k} m {value(v)}" for k, v in facts["depth_error_m"].items())
             lines.append(f"  depth error (m) at {at}")

@@ -54,6 +54,21 @@ def test_events_data_gt_result_and_evaluation(files, capsys):
     assert rc == rc2 == 0 and by_file.replace(str(files["eval"] / "metrics.json"), str(files["eval"])) == by_folder
 
 
+def test_an_evaluation_s_rotation_score_is_described(files, tmp_path, capsys):
+    # a rotation result's evaluation (or an egomotion one with no translation to score) has its ARRE under
+    # "rotation", not "egomotion": cmax info said nothing of it
+    m = json.loads((files["eval"] / "metrics.json").read_text())
+    m.pop("egomotion", None)
+    m["rotation"] = {"arre_rad": 0.0123, "arre_norm": "angle", "n_windows": 7, "arre_median_rad": 0.011}
+    (tmp_path / "ev").mkdir()
+    (tmp_path / "ev" / "metrics.json").write_text(json.dumps(m))
+    rc, out, err = cli(capsys, tmp_path / "ev")
+    assert rc == 0, err
+    assert "\n  rotation: arre_rad 0.0123, n_windows 7\n" in out, out
+    rc, out, _ = cli(capsys, "--json", tmp_path / "ev")
+    assert rc == 0 and json.loads(out)["rotation"] == {"arre_rad": 0.0123, "n_windows": 7}
+
+
 def test_a_result_s_dense_per_window_maps_are_not_read(files, tmp_path, capsys, monkeypatch):
     """``cmax info`` of an egomotion result read its dense (K, H, W) inverse depth whole to print its shape: 0.93 GB
     peak for 2,169 windows at 260 x 346 (a 10-minute sequence's frame windows: 6.7 GB). The shape is printed as
