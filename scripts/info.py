@@ -371,6 +371,9 @@ def _evaluation(path: Path) -> dict:
     out = {"kind": "evaluation", "method": m.get("method"), "sequence": m.get("sequence"), "dt": m.get("dt"),
            "protocol": m["protocol"].get("name") if isinstance(m.get("protocol"), dict) else m.get("protocol"),
            "pred": m.get("files", {}).get("pred"), "sequence_metrics": plain}
+    if not plain and isinstance(m.get("flow_not_evaluated"), dict):  # (it printed an empty "flow:" line)
+        counts = m["flow_not_evaluated"].get("status_counts")
+        out["flow_not_evaluated"] = dict(counts) if isinstance(counts, dict) else {}
     if isinstance(m.get("egomotion"), dict):
         out["egomotion"] = {k: v for k, v in m["egomotion"].items() if k in ("arpe_deg", "arre_rad", "n_windows")}
     elif isinstance(m.get("rotation"), dict):  # (a rotation result's ARRE, or an egomotion one without ARPE: unsaid)
@@ -722,6 +725,9 @@ def format_info(facts: dict) -> list[str]:
 
         lines = [f"{path}: evaluation of {facts['method']} on {facts['sequence']} (dt = {facts['dt']}, protocol "
                  f"{facts['protocol']}; {facts['pred']})", f"  flow: {fmt(facts['sequence_metrics'])}"]
+        if "flow_not_evaluated" in facts:
+            counts = ", ".join(f"{k}: {v}" for k, v in sorted(facts["flow_not_evaluated"].items()))
+            lines[1] = f"  flow: no window could be scored ({counts or 'the result has no windows'})"
         if "egomotion" in facts:
             lines.append(f"  egomotion: {fmt(facts['egomotion'])}")
         if "rotation" in facts:

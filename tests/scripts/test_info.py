@@ -69,6 +69,22 @@ def test_an_evaluation_s_rotation_score_is_described(files, tmp_path, capsys):
     assert rc == 0 and json.loads(out)["rotation"] == {"arre_rad": 0.0123, "n_windows": 7}
 
 
+def test_an_evaluation_that_scored_no_flow_says_so(files, tmp_path, capsys):
+    # no window scored: cmax evaluate writes flow_not_evaluated instead of sequence_metrics, and cmax info
+    # printed an empty "  flow: " line
+    m = json.loads((files["eval"] / "metrics.json").read_text())
+    m.pop("sequence_metrics")
+    m["flow_not_evaluated"] = {"n_windows_total": 4, "status_counts": {"pred_not_ok": 3, "outside_section": 1},
+                               "n_data_frame_windows": 4}
+    (tmp_path / "ev").mkdir()
+    (tmp_path / "ev" / "metrics.json").write_text(json.dumps(m))
+    rc, out, err = cli(capsys, tmp_path / "ev")
+    assert rc == 0, err
+    assert "\n  flow: no window could be scored (outside_section: 1, pred_not_ok: 3)\n" in out, out
+    rc, out, _ = cli(capsys, "--json", tmp_path / "ev")
+    assert rc == 0 and json.loads(out)["flow_not_evaluated"] == {"pred_not_ok": 3, "outside_section": 1}
+
+
 def test_a_result_s_dense_per_window_maps_are_not_read(files, tmp_path, capsys, monkeypatch):
     """``cmax info`` of an egomotion result read its dense (K, H, W) inverse depth whole to print its shape: 0.93 GB
     peak for 2,169 windows at 260 x 346 (a 10-minute sequence's frame windows: 6.7 GB). The shape is printed as
