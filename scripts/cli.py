@@ -2361,7 +2361,9 @@ def _run_convert(args) -> int:
 def _add_info(p: argparse.ArgumentParser) -> None:
     p.add_argument("paths", nargs="+", metavar="PATH",
                    help="event file (.npz, .txt, .txt.gz), MVSEC data or ground-truth file, result file, "
-                        "checkpoint (.pt), calibration folder or camchain yaml, evaluation folder, training run folder")
+                        "checkpoint (.pt), calibration folder, camchain yaml or calib.txt, evaluation folder, training "
+                        "run folder, an unfinished run's RESULT.h5.parts or evaluation's folder, a folder of "
+                        "sequences, DSEC files (events.h5, rectify_map.h5, a flow folder, flow PNG or timestamp file)")
     p.add_argument("--json", action="store_true", help="print one JSON object per path instead")
     p.add_argument("--time-unit", choices=tuple(TIME_UNITS), default=None,
                    help="the unit of an event file's t (.npz, .txt), as cmax solve --time-unit (default: integers "
