@@ -16,8 +16,7 @@ On the embedded default (no download), for each demo sequence (a small simulated
    result of the same windows as the reference row, then the tables
    (flow dt = 1 and dt = 4: AEE and % outlier; egomotion: ARPE / ARRE; depth error at 10 / 20 / 30 m)
    printed and written as ``OUT/tables.md`` and ``OUT/tables.tex``, and a side-by-side flow figure per
-   sequence
-   (``OUT/figures/``);
+   sequence and dt (``OUT/figures/<seq>_dt<dt>_comparison.png``);
 5. the egomotion + depth network (``learned/checkpoints/egodepth_quarter_sim.pt``) on a held-out
    half-scale drive (:data:`EGODEPTH_SEQUENCES`, the scale it was trained at), dt = 1, beside the
    classical stereo solver (``cmax solve --method stereo-egomotion --min-window-events 15000``) and
