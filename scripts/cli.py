@@ -2322,6 +2322,29 @@ def _add_convert(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help=_NO_PROGRESS_HELP)
 
 
+def _remove_stale_conversion(targets, written) -> list[Path]:
+    """The files of the layout (``targets``; a ``flow`` folder: its ``forward/*.png`` and
+    ``forward_timestamps.txt``, then the folders if empty) that a ``--overwrite`` conversion did not write
+    (``written``), removed; returns what was removed."""
+    written = {Path(p) for p in written}
+    removed = []
+    for path in map(Path, targets):
+        if path.name == "flow" and path.is_dir():
+            files = sorted((path / "forward").glob("*.png")) + [path / "forward_timestamps.txt"]
+            stale = [f for f in files if f.is_file() and f not in written]
+            if stale and not any(f in written for f in files):
+                for f in stale:
+                    f.unlink()
+                for folder in (path / "forward", path):
+                    with contextlib.suppress(OSError):  # (not empty: something of the user's)
+                        folder.rmdir()
+                removed.append(path)
+        elif path.is_file() and path not in written:
+            path.unlink()
+            removed.append(path)
+    return removed
+
+
 def _run_convert(args) -> int:
     from eval.export import ExportError, convert
 
@@ -2332,20 +2355,23 @@ def _run_convert(args) -> int:
         _out_file(out, example="events.h5")
     else:
         _out_folder(out)
+    # (every file of the layout, those this run will not write too: an earlier conversion's calib.txt or
+    # rectify_map.h5 left beside the new events would be read with them)
     if args.to == "ecd":
         targets = [out / n for n in ("events.txt", "calib.txt", "imu.txt", "groundtruth.txt")]
     else:
         targets = [out / "events.h5" if out.suffix.lower() not in (".h5", ".hdf5") else out]
-        if args.calib is not None:
-            targets.append(targets[0].parent / "rectify_map.h5")
-        if args.gt is not None:
-            targets.append(targets[0].parent / "flow")
+        targets += [targets[0].parent / "rectify_map.h5", targets[0].parent / "flow"]
     _refuse_existing(targets, args.overwrite, "convert")
     try:
         written = convert(args.data, args.to, out, gt_path=args.gt, calib=args.calib, camera=args.camera,
                           progress=not args.no_progress)
     except ExportError as exc:
         raise CliError(str(exc)) from exc
+    removed = _remove_stale_conversion(targets, written) if args.overwrite else []
+    if removed:
+        print(f"cmax convert: removed {', '.join(str(p) for p in removed)}: an earlier conversion's, which this one "
+              "does not write (it would have been read with the new events)", file=sys.stderr)
     pngs = [p for p in written if p.suffix == ".png"]  # (DSEC's flow GT: one per GT frame)
     listed = [str(p) for p in written if p.suffix != ".png"]
     if pngs:

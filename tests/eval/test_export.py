@@ -240,3 +240,34 @@ def test_convert_shows_its_progress(sim, tmp_path, monkeypatch, capsys, fmt):
     assert f"cmax convert {name}" in err and "100%" in err, err
     assert main(["convert", str(sim["data"]), "--to", fmt, "--out", str(tmp_path / "b"), "--no-progress"]) == 0
     assert "cmax convert" not in capsys.readouterr().err
+
+
+def test_a_conversion_over_an_earlier_one_leaves_none_of_its_files(sim, tmp_path, capsys):
+    """--overwrite without --calib / --gt left the earlier conversion's calib.txt and groundtruth.txt (ECD), or its
+    rectify_map.h5 and flow GT (DSEC), beside the new events, to be read with them; and a DSEC conversion without
+    --calib was not even refused over an earlier rectify_map.h5. They are refused without --overwrite, removed with
+    it (and the run says so)."""
+    ecd = tmp_path / "ecd"
+    full = ["--gt", str(sim["gt"]), "--calib", str(sim["calib_dir"])]
+    assert main(["convert", str(sim["data"]), "--to", "ecd", "--out", str(ecd), *full]) == 0
+    assert {p.name for p in ecd.iterdir()} == {"events.txt", "calib.txt", "imu.txt", "groundtruth.txt"}
+    capsys.readouterr()
+    assert main(["convert", str(sim["data"]), "--to", "ecd", "--out", str(ecd), "--overwrite"]) == 0
+    err = capsys.readouterr().err
+    assert {p.name for p in ecd.iterdir()} == {"events.txt", "imu.txt"}  # (the simulator's IMU: written again)
+    assert f"removed {ecd / 'calib.txt'}, {ecd / 'groundtruth.txt'}: an earlier conversion's" in err
+
+    seq = tmp_path / "seq"
+    assert main(["convert", str(sim["data"]), "--to", "dsec", "--out", str(seq / "events.h5"), *full]) == 0
+    (seq / "notes.txt").write_text("the user's")
+    (seq / "events.h5").unlink()  # (an earlier conversion's maps and flow GT without its events)
+    capsys.readouterr()
+    assert main(["convert", str(sim["data"]), "--to", "dsec", "--out", str(seq / "events.h5")]) == 2
+    assert "rectify_map.h5 exists; pass --overwrite" in capsys.readouterr().err
+    assert main(["convert", str(sim["data"]), "--to", "dsec", "--out", str(seq / "events.h5"), "--overwrite"]) == 0
+    assert f"removed {seq / 'rectify_map.h5'}, {seq / 'flow'}: an earlier conversion's" in capsys.readouterr().err
+    assert {p.name for p in seq.iterdir()} == {"events.h5", "notes.txt"}
+    # written again with them: nothing is removed
+    assert main(["convert", str(sim["data"]), "--to", "dsec", "--out", str(seq / "events.h5"), *full,
+                 "--overwrite"]) == 0
+    assert "removed" not in capsys.readouterr().err and (seq / "rectify_map.h5").is_file()
