@@ -468,6 +468,20 @@ def _open(path: Path) -> h5py.File:
     return f
 
 
+def _plain_attr(value):
+    """An HDF5 attribute of a file without ``attrs_json`` (written by hand or by another tool) as a plain value:
+    an array as a list, and text stored as fixed-length bytes (what ``np.bytes_``, C and MATLAB writers store)
+    as ``str`` (UTF-8), as h5py gives variable-length text: as bytes, an ``inverse_depth_unit`` of ``"1/m"``
+    read as a relative depth and an evaluation's ``metrics.json`` could not be written."""
+    if isinstance(value, np.ndarray):
+        value = value.tolist()
+    if isinstance(value, list):
+        return [_plain_attr(v) for v in value]
+    if isinstance(value, bytes):  # (np.bytes_ too)
+        return value.decode("utf-8", errors="replace")
+    return value
+
+
 class WindowArray:
     """A per-window extra array of a result file left on the disk (:func:`read_result`'s ``lazy_extras``):
     ``shape``, ``dtype``, ``ndim`` and ``len()`` are the dataset's, and ``array[k]`` (an integer window index)
@@ -570,7 +584,7 @@ def read_result(path: str | os.PathLike, load_flow: bool = True, extras=None,
                     raise ResultFileError(f"{path}: attribute attrs_json must be a JSON object, got a JSON "
                                           f"{type(attrs).__name__}")
             else:
-                attrs = {key: (v.tolist() if isinstance(v, np.ndarray) else v) for key, v in f.attrs.items()}
+                attrs = {key: _plain_attr(v) for key, v in f.attrs.items()}
             wanted = None if extras is None else set(extras)
             extras = {}
             for name, obj in f.items():
