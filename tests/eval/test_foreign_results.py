@@ -3,13 +3,17 @@ the format: read and scored as the same content written by cmax's own writer."""
 
 from __future__ import annotations
 
+import re
+import shutil
+
 import h5py
 import numpy as np
 import pytest
 
 from cmax.mvsec import MvsecData
-from cmax.result_file import read_result
+from cmax.result_file import ResultFileError, read_result
 from eval.evaluate import evaluate_flow
+from tests._proc import ROOT
 from tests.eval.test_evaluate import H, V, W, body_velocities, make_pred, make_sequence
 
 
@@ -59,3 +63,43 @@ def test_text_attributes_stored_as_fixed_length_bytes_read_as_text(seq, tmp_path
     expected = _score(seq, ours, tmp_path / "e_ours")
     assert "depth" in expected and expected["depth"]["10"] > 0  # (metric: scored as it is, not median-scaled)
     assert _score(seq, theirs, tmp_path / "e_theirs") == expected
+
+
+def _readme_required_keys() -> list[str]:
+    """The keys the README's "Result file (HDF5)" section says a result file must have."""
+    text = (ROOT / "README.md").read_text(encoding="utf-8")
+    section = text.split("### Result file (HDF5)", 1)[1].split("\n## ", 1)[0]
+    match = re.search(r"Required \([^)]*\): (.*?);", section, flags=re.S)
+    assert match, "README's result-file section does not say which keys are required"
+    return re.findall(r"`([a-z0-9_]+)`", match.group(1))
+
+
+def test_a_file_of_the_keys_the_readme_requires_alone_is_read_and_scored(seq, tmp_path):
+    """The README's table listed every key cmax writes without saying which a reader needs, so that a file
+    written as the README describes it could be refused for a key it does not require, or lack one it does: it
+    now names the required keys and what a method without a loss writes there. A file of those alone, written
+    with h5py, is scored as cmax's own file of the same flow; without any one of them it is refused."""
+    required = _readme_required_keys()
+    ours = make_pred(tmp_path / "ours.h5", seq["data"], 1, lambda k, t0, t1: V + 0.1 * k)
+    k = len(read_result(ours, load_flow=False))
+    theirs = tmp_path / "theirs.h5"
+    with h5py.File(ours, "r") as src, h5py.File(theirs, "w") as f:
+        for key in required:
+            if key == "status":
+                f.create_dataset(key, data=list(src[key].asstr()[()]), dtype=h5py.string_dtype("utf-8"))
+            elif key in ("loss_before", "loss_after", "seconds"):  # (the README: NaN where a method has none)
+                f.create_dataset(key, data=np.full(k, np.nan))
+            elif key == "iterations":
+                f.create_dataset(key, data=np.zeros(k, np.int64))
+            else:
+                f.create_dataset(key, data=src[key][()])
+    expected = _score(seq, ours, tmp_path / "e_ours")
+    assert expected["sequence_metrics"]["aee"] > 0
+    assert _score(seq, theirs, tmp_path / "e_theirs") == expected
+    for key in required:
+        lacking = tmp_path / f"without_{key}.h5"
+        shutil.copyfile(theirs, lacking)
+        with h5py.File(lacking, "r+") as f:
+            del f[key]
+        with pytest.raises(ResultFileError, match=f"missing key.*{key}"):
+            read_result(lacking, load_flow=False)
