@@ -32,7 +32,9 @@ returns either dtype, and :mod:`cmax.driver` flags the windows of a solver that 
 
 Attributes: ``format = "cmax-result"``, ``format_version``, ``attrs_json`` (every setting: method name,
 solver settings, source file, windowing options, as JSON, read back exactly) and the same settings
-flattened into plain attributes (``solver.patch_size`` ...) for tools such as ``h5dump``.
+flattened into plain attributes (``solver.patch_size`` ...) for tools such as ``h5dump``. Each dataset of a
+known meaning has the attributes ``unit`` and ``description`` (the velocities also ``frame``), so that a tool
+reading the file with plain h5py can tell its units and conventions (:func:`dataset_attrs`); no reader needs them.
 
 Every reader refuses a file whose ``format_version`` is newer than :data:`FORMAT_VERSION` (a later cmax's
 layout, which this one would misread) or is not a positive integer; a file without the attribute (written by
@@ -67,6 +69,7 @@ __all__ = [
     "SolveResult",
     "WindowArray",
     "WindowRecord",
+    "dataset_attrs",
     "positive_whole",
     "read_result",
     "read_window_array",
@@ -102,6 +105,65 @@ def inverse_depth_is_metric(attrs: dict) -> bool:
     if "inverse_depth_unit" in attrs:
         return attrs["inverse_depth_unit"] == METRIC_INVERSE_DEPTH_UNIT
     return attrs.get("method") != "egomotion" and not str(attrs.get("linear_velocity_unit", "")).startswith("unit")
+
+
+#: The camera frame the velocities of a result are in (``frame`` attribute of the velocity datasets).
+CAMERA_FRAME = "camera: the camera's own (moving) frame, x right, y down, z forward (optical axis)"
+RECTIFIED_FRAME = ("rectified camera: the frame of the calibration's rectified camera, X_rect = R X_cam (R its "
+                   "rectification_matrix; the file's rectified_events, calibration_file / calibration)")
+
+_POSE = ("constant over the window; the camera's pose at t1_s in its frame at t0_s, inv(T_world_cam(t0_s)) "
+         "T_world_cam(t1_s), is the SE(3) exponential of (w, v) (t1_s - t0_s) (cmax.se3.twist_to_pose)")
+_DESCRIPTIONS = {
+    "t0_s": ("s", "window start on the input's clock (events t0_s <= t < t1_s)"),
+    "t1_s": ("s", "window end on the input's clock (exclusive)"),
+    "flow_px_per_s": ("px/s", "(dx, dy) at each pixel (x = column, y = row): the displacement over the window of "
+                              "the point at that pixel at t0_s, divided by t1_s - t0_s (times t1_s - t0_s: pixels "
+                              "per window)"),
+    "loss_before": ("1", "the solver's timestamp loss at zero motion (NaN: not solved)"),
+    "loss_after": ("1", "the solver's timestamp loss at its solution (NaN: not solved)"),
+    "seconds": ("s", "the solver's time for the window"),
+    "iterations": ("1", "optimizer iterations"),
+    "num_events": ("1", "events the window was solved on"),
+    "status": ("", "ok, or the reason the window was flagged"),
+    "event_i0": ("1", "index of the window's first event in the input (-1: not given)"),
+    "event_i1": ("1", "index one past the window's last event in the input (-1: not given)"),
+    "patch_flow_px_per_s": ("px/s", "the patch solver's flow per patch (dx, dy), as flow_px_per_s"),
+    "angular_velocity_rad_per_s": ("rad/s", "the camera's angular velocity (w) in its own frame (attribute frame), "
+                                            + _POSE),
+    "linear_velocity": (None, "the camera's linear velocity (v) in its own frame (attribute frame), " + _POSE),
+    "linear_velocity_per_window": (None, "the solver's own linear_velocity of the window, before --smooth-velocity"),
+    "inverse_depth": (None, "1 / depth along the optical axis (z) at each pixel of the flow's grid, of the scene "
+                            "the window's events saw (cmax evaluate: against the GT depth frame nearest t0_s)"),
+    "relative_inverse_depth": (None, "the monocular inverse depth of the windows the stereo step flagged, as "
+                                     "inverse_depth"),
+    "depth_m": ("m", "depth along the optical axis (z) at each pixel of the flow's grid (cmax evaluate: against "
+                     "the GT depth frame nearest t0_s)"),
+}
+_UNIT_ATTRS = {"linear_velocity": "linear_velocity_unit", "linear_velocity_per_window": "linear_velocity_unit",
+               "inverse_depth": "inverse_depth_unit", "relative_inverse_depth": "relative_inverse_depth_unit"}
+_RELATIVE_NOTE = ("; monocular, without scale: 1 / (depth in units of the distance the camera travels in 1 s), i.e. "
+                  "|v| / z with |v| the true speed in m/s: divided by that speed it is 1/m")
+
+
+def dataset_attrs(name: str, attrs: dict) -> dict:
+    """The attributes that say what the dataset ``name`` of a result file with the settings ``attrs`` holds
+    (``unit``, ``description``; the velocities' ``frame``), so that a tool reading the file with plain h5py
+    need not know this module: {} for a name without a known meaning. A unit the settings leave open (a
+    ``linear_velocity`` without ``linear_velocity_unit``) is "not stated"."""
+    if name not in _DESCRIPTIONS:
+        return {}
+    unit, text = _DESCRIPTIONS[name]
+    if unit is None:
+        unit = str(attrs.get(_UNIT_ATTRS[name], "not stated"))
+    if name in ("inverse_depth", "relative_inverse_depth") and unit.startswith("relative"):
+        text += _RELATIVE_NOTE
+    if name == "flow_px_per_s" and attrs.get("flow_grid") == "rectified":
+        text += "; on the rectified pixel grid (rectify_map_file)"
+    out = {"unit": unit, "description": text}
+    if name in ("angular_velocity_rad_per_s", "linear_velocity", "linear_velocity_per_window"):
+        out["frame"] = RECTIFIED_FRAME if attrs.get("rectified_events") else CAMERA_FRAME
+    return out
 
 
 class ResultFileError(ValueError):
@@ -264,6 +326,8 @@ class ResultWriter:
             f.create_dataset(name, shape=(k, *shape), dtype=dtype, fillvalue=value,
                              chunks=(1, *shape) if big and k else None,
                              compression="lzf" if big and k else None)
+        for name, ds in f.items():
+            ds.attrs.update(dataset_attrs(name, self.attrs))
         f.attrs["format"] = FORMAT_NAME
         f.attrs["format_version"] = FORMAT_VERSION
         f.attrs["attrs_json"] = json.dumps(self.attrs, sort_keys=True)
@@ -657,10 +721,13 @@ def update_result(path: str | os.PathLike, extras=None, attrs: dict | None = Non
                 f.create_dataset(name, data=value)
                 keys.add(name)
             f.attrs["extra_keys"] = json.dumps(sorted(keys))
+            old = json.loads(f.attrs["attrs_json"]) if "attrs_json" in f.attrs else {}
+            settings = {**old, **to_jsonable(dict(attrs or {}))}
+            for name in (extras or {}):  # (a new dataset: its unit and meaning, as the writer gives them)
+                f[name].attrs.update(dataset_attrs(name, settings))
             if attrs:
                 new = to_jsonable(dict(attrs))
-                old = json.loads(f.attrs["attrs_json"]) if "attrs_json" in f.attrs else {}
-                f.attrs["attrs_json"] = json.dumps({**old, **new}, sort_keys=True)
+                f.attrs["attrs_json"] = json.dumps(settings, sort_keys=True)
                 flat: dict = {}
                 _flatten("", new, flat)
                 for key, value in flat.items():

@@ -108,6 +108,50 @@ def test_round_trip_is_exact_and_layout_as_documented(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["r.h5"]  # no temporary file left behind
 
 
+
+def _dataset_attrs(path) -> dict:
+    with h5py.File(path, "r") as f:
+        return {name: {k: str(v) for k, v in ds.attrs.items()} for name, ds in f.items()}
+
+
+def test_the_datasets_say_their_units_and_conventions_to_a_plain_hdf5_reader(tmp_path):
+    """A tool reading a result with plain h5py found the velocities' and depths' units only in file attributes
+    whose names it had to know from the README, and nowhere what the flow is a rate of, which frame the velocities
+    are in or how a monocular inverse depth is scaled: each dataset now has ``unit`` and ``description`` (the
+    velocities ``frame``), from the file's settings; arrays update_result adds get them too."""
+    from cmax.result_file import CAMERA_FRAME, METRIC_INVERSE_DEPTH_UNIT, RECTIFIED_FRAME, RELATIVE_INVERSE_DEPTH_UNIT
+
+    src = _result()
+    mono = dataclasses.replace(
+        src, extras={**src.extras, "linear_velocity": np.ones((K, 3)), "inverse_depth": np.ones((K, H, W), np.float32)},
+        attrs={"method": "egomotion", "linear_velocity_unit": "unit vector (direction only; monocular scale |v| = 1)",
+               "inverse_depth_unit": RELATIVE_INVERSE_DEPTH_UNIT})
+    got = _dataset_attrs(write_result(tmp_path / "mono.h5", mono))
+    assert got["flow_px_per_s"]["unit"] == "px/s"
+    assert "at t0_s, divided by t1_s - t0_s" in got["flow_px_per_s"]["description"]
+    assert got["t0_s"]["unit"] == got["t1_s"]["unit"] == got["seconds"]["unit"] == "s"
+    assert got["angular_velocity_rad_per_s"]["unit"] == "rad/s"
+    assert got["angular_velocity_rad_per_s"]["frame"] == got["linear_velocity"]["frame"] == CAMERA_FRAME
+    assert "SE(3) exponential" in got["linear_velocity"]["description"]
+    assert got["linear_velocity"]["unit"].startswith("unit vector")
+    assert got["inverse_depth"]["unit"] == RELATIVE_INVERSE_DEPTH_UNIT
+    assert "|v| / z" in got["inverse_depth"]["description"]
+    assert "evaluations" not in got or got["evaluations"] == {}  # (no meaning known: nothing said)
+    stereo = dataclasses.replace(mono, attrs={"method": "stereo_egomotion", "linear_velocity_unit": "m/s",
+                                              "inverse_depth_unit": METRIC_INVERSE_DEPTH_UNIT,
+                                              "rectified_events": True})
+    path = write_result(tmp_path / "stereo.h5", stereo)
+    got = _dataset_attrs(path)
+    assert (got["linear_velocity"]["unit"], got["inverse_depth"]["unit"]) == ("m/s", "1/m")
+    assert "|v| / z" not in got["inverse_depth"]["description"]
+    assert got["angular_velocity_rad_per_s"]["frame"] == RECTIFIED_FRAME
+    update_result(path, {"linear_velocity_per_window": np.zeros((K, 3)), "linear_velocity": np.ones((K, 3))})
+    got = _dataset_attrs(path)
+    assert got["linear_velocity_per_window"]["unit"] == got["linear_velocity"]["unit"] == "m/s"
+    assert got["linear_velocity"]["frame"] == RECTIFIED_FRAME
+    assert got["flow_px_per_s"]["unit"] == "px/s"  # (kept through the copy)
+    assert read_result(path).attrs == stereo.attrs  # (the settings are unchanged by them)
+
 def test_read_without_flow_and_one_window(tmp_path):
     src = _result(1)
     path = write_result(tmp_path / "r.h5", src)
