@@ -181,10 +181,12 @@ __all__ = [
     "ALIGNED_DEPTH_CAP_M",
     "DEPTH_CAP_M",
     "DEPTH_MATCH_SLACK_S",
+    "LEGACY_RELATIVE_DEPTH_KEY",
     "METRICS_FORMAT",
     "METRICS_VERSION",
     "PARTS_DIR",
     "EvaluationError",
+    "depth_key_of",
     "evaluate_flow",
     "match_frame_windows",
     "nearest_depth_frame",
@@ -382,6 +384,7 @@ class _Inputs:
         # the extra arrays the depth and egomotion scores read: a shape of its own is a wrong file, not a window
         # to leave out (it raised deep in the scoring, or was counted as a non-finite depth on every frame)
         for key, shape in (("depth_m", self.sensor_size), ("inverse_depth", self.sensor_size),
+                           (depth_key_of(self.pred.extras), self.sensor_size),
                            ("angular_velocity_rad_per_s", (3,)), ("linear_velocity", (3,))):
             arr = self.pred.extras.get(key)
             if arr is not None and tuple(arr.shape[1:]) != tuple(shape):
@@ -720,7 +723,7 @@ def _depth_frame(inp: _Inputs, k: int, key: str, dts: np.ndarray, half: float, r
     if j is None or e1 <= e0:
         return None
     pred = np.asarray(inp.pred.extras[key][k], dtype=np.float64)
-    if key == "inverse_depth":
+    if key in ("inverse_depth", LEGACY_RELATIVE_DEPTH_KEY):
         with np.errstate(divide="ignore"):  # (NaN, no estimate, stays NaN: NaN > 0 is False)
             pred = np.where(pred > 0, 1.0 / pred, np.where(np.isnan(pred), np.nan, np.inf))
     ev = inp.events(e0, e1)
@@ -1152,6 +1155,17 @@ def _warn_outside_flow_region(attrs: dict, region: np.ndarray, protocol: str, pr
                       "--full-sensor)", stacklevel=3)
 
 
+#: Where a monocular egomotion result of before 2026-12-14 holds its (relative) inverse depth: it had no
+#: ``inverse_depth``. (The stereo solver's files hold one beside it: the windows its stereo step flagged.)
+LEGACY_RELATIVE_DEPTH_KEY = "relative_inverse_depth"
+
+
+def depth_key_of(extras) -> str | None:
+    """The per-window array a result's depth is scored from: ``depth_m``, else ``inverse_depth``, else, in a
+    monocular result of an earlier cmax that had neither, :data:`LEGACY_RELATIVE_DEPTH_KEY`; None without one."""
+    return next((key for key in ("depth_m", "inverse_depth", LEGACY_RELATIVE_DEPTH_KEY) if key in extras), None)
+
+
 def _not_scored(metrics: dict, text: str) -> None:
     """A score the result holds the arrays for that cannot be made: a warning and a note in ``metrics``."""
     metrics.setdefault("notes", []).append(text)
@@ -1164,7 +1178,11 @@ def _evaluate_extras_and_draw(inp: _Inputs, metrics: dict, records: list, by_k: 
     """Depth and egomotion scores into ``metrics``; the figures drawn under ``stage`` (paths relative to it,
     ``figures/...``): the window figures first, then depth and trajectory."""
     fig_paths: list[str] = []
-    depth_key = next((key for key in ("depth_m", "inverse_depth") if key in inp.pred.extras), None)
+    depth_key = depth_key_of(inp.pred.extras)
+    if depth_key == LEGACY_RELATIVE_DEPTH_KEY:  # (it was left unscored without a word)
+        metrics.setdefault("notes", []).append(
+            f"the result's depth is its {depth_key} (a monocular solve of before 2026-12-14, which had no "
+            "inverse_depth): scored as a relative inverse depth, median-scaled, as depth_scale_aligned")
     if depth_key is not None:
         # windows whose depth is scored although their flow and motion are not (a flag of their own)
         depth_only = [r["k"] for r in records
@@ -1172,7 +1190,8 @@ def _evaluate_extras_and_draw(inp: _Inputs, metrics: dict, records: list, by_k: 
                       and (sec is None or (sec[0] <= r["t0_s"] and r["t1_s"] <= sec[1]))]
         depth_ks = sorted(eligible + depth_only)
         # the monocular solver's inverse depth has no metric scale: scored median-scaled, apart
-        align = depth_key == "inverse_depth" and not inverse_depth_is_metric(inp.pred.attrs)
+        align = depth_key == LEGACY_RELATIVE_DEPTH_KEY or (depth_key == "inverse_depth"
+                                                           and not inverse_depth_is_metric(inp.pred.attrs))
         # a result solved on rectified events: its depth also scored apart at the raw pixels whose rectified
         # point lies inside the rectified image and at those beyond it (a fisheye's periphery: on the
         # rectified image no events there, the depth the border's; measured on a covering canvas)

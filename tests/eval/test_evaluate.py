@@ -1145,6 +1145,35 @@ def test_relative_inverse_depth_is_scored_median_scaled_apart(seq, tmp_path):
     assert "depth_scale_aligned" not in m2 and m2["depth"]["10"] > errors[0]
 
 
+
+def test_a_monocular_result_of_an_earlier_version_has_its_relative_inverse_depth_scored(seq, tmp_path):
+    """Until 2026-12-14 the monocular solver stored its depth as ``relative_inverse_depth`` (no ``inverse_depth``):
+    such a file (format_version 1 as today's) was evaluated without its depth and without a word. It is scored as
+    the same depth in today's layout, median-scaled, with a note; a stereo file's ``relative_inverse_depth`` (its
+    flagged windows') still leaves its metric ``inverse_depth`` scored."""
+    k = 16
+    pattern = np.where((np.arange(W) // 3) % 2 == 0, 0.4, 0.6).astype(np.float32) * np.ones((k, H, 1), np.float32)
+    unit = "unit vector (direction only; monocular scale |v| = 1)"
+    today = make_pred(tmp_path / "today.h5", seq["data"], 1, lambda k, t0, t1: V,
+                      attrs={"method": "egomotion", "linear_velocity_unit": unit,
+                             "inverse_depth_unit": RELATIVE_INVERSE_DEPTH_UNIT}, extras={"inverse_depth": pattern})
+    old = make_pred(tmp_path / "old.h5", seq["data"], 1, lambda k, t0, t1: V,
+                    attrs={"method": "egomotion", "linear_velocity_unit": unit,
+                           "relative_inverse_depth_unit": "1 / (distance per second) at |v| = 1"},
+                    extras={"relative_inverse_depth": pattern})
+    expected = run(seq, today, tmp_path / "today")["depth_scale_aligned"]
+    assert expected["10"] > 0.1
+    m = run(seq, old, tmp_path / "old")
+    assert m["depth_scale_aligned"] == expected and "depth" not in m
+    assert m["depth_details"]["source_key"] == "relative_inverse_depth"
+    assert any("before 2026-12-14" in note for note in m["notes"])
+    stereo = make_pred(tmp_path / "stereo.h5", seq["data"], 1, lambda k, t0, t1: V,
+                       attrs={"method": "stereo_egomotion", "inverse_depth_unit": "1/m"},
+                       extras={"inverse_depth": np.full((k, H, W), 0.25, np.float32),
+                               "relative_inverse_depth": pattern})
+    m2 = run(seq, stereo, tmp_path / "stereo")
+    assert m2["depth"]["10"] == pytest.approx(1.0) and "depth_scale_aligned" not in m2
+
 def test_relative_inverse_depth_at_its_bound_is_scored_at_the_cap(seq, tmp_path):
     """A patch at the monocular solver's bound (inverse depth 0: no parallax) is scored at the range's cap
     once median-scaled, whether it holds an exact zero or 4e-8: neither decides nor leaves the frame."""
