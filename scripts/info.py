@@ -247,6 +247,12 @@ def _mvsec_gt(path: Path, f: h5py.File) -> dict:
     return {"kind": "mvsec_gt", "keys": keys, "warnings": warnings}
 
 
+#: A result's settings shown on lines of their own (and as keys of its ``--json`` object): the units of its arrays
+#: (``depth_unit`` and ``relative_inverse_depth_unit`` too: they were shown only among the settings) and its network.
+_RESULT_FACTS = ("linear_velocity_unit", "inverse_depth_unit", "relative_inverse_depth_unit", "depth_unit",
+                 "checkpoint")
+
+
 def _result(path: Path) -> dict:
     from cmax.result_file import read_result, summarize
 
@@ -259,7 +265,7 @@ def _result(path: Path) -> dict:
            "settings": {k: r.attrs[k] for k in sorted(r.attrs)}}
     if len(r):
         out.update(first_s=float(r.t0_s[0]), last_s=float(r.t1_s[-1]))
-    for key in ("linear_velocity_unit", "inverse_depth_unit", "checkpoint"):
+    for key in _RESULT_FACTS:
         if key in r.attrs:
             out[key] = r.attrs[key]
     return out
@@ -666,7 +672,7 @@ def format_info(facts: dict) -> list[str]:
                 lines.append(f"  {name}: {' x '.join(map(str, shape))}")
         if scalars:
             lines.append(f"  one value per window: {', '.join(scalars)}")
-        for key in ("linear_velocity_unit", "inverse_depth_unit", "checkpoint"):
+        for key in _RESULT_FACTS:
             if key in facts:
                 lines.append(f"  {key}: {facts[key]}")
         plain = [f"{k} = {v}" for k, v in facts["settings"].items() if not isinstance(v, (dict, list))]

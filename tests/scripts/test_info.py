@@ -640,3 +640,21 @@ def test_json_nested_too_deep_is_named_not_a_traceback(tmp_path, capsys):
     (tmp_path / "ev2" / ".evaluate_parts" / "windows.jsonl").write_text('{"k": 0}\n' + deep + "\n")
     rc, out, err = cli(capsys, tmp_path / "ev2")
     assert rc == 0 and "an unfinished evaluation: 1 window done" in out, (out, err)
+
+
+def test_every_unit_of_a_result_is_shown(files, tmp_path, capsys):
+    """The README says cmax info shows a result's units: ``linear_velocity_unit`` and ``inverse_depth_unit`` had lines
+    of their own, but a network's or baseline's ``depth_unit`` and the stereo solver's ``relative_inverse_depth_unit``
+    were shown only inside the settings line, and were no key of the ``--json`` object."""
+    k = 16
+    units = {"linear_velocity_unit": "m/s", "inverse_depth_unit": "1/m", "depth_unit": "m",
+             "relative_inverse_depth_unit": "relative (windows the stereo step flagged)"}
+    pred = make_pred(tmp_path / "u.h5", files["data"], 1, lambda k, t0, t1: V, attrs={"method": "toy", **units},
+                     extras={"depth_m": np.full((k, *files_size(files)), 5.0, np.float32)})
+    rc, out, err = cli(capsys, pred)
+    assert rc == 0, err
+    for key, value in units.items():
+        assert f"\n  {key}: {value}\n" in out, (key, out)
+    rc, out, err = cli(capsys, pred, "--json")
+    facts = json.loads(out)
+    assert rc == 0 and all(facts[key] == value for key, value in units.items()), facts
