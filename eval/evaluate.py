@@ -393,6 +393,11 @@ class _Inputs:
                                       f"(K windows{', H, W' if len(shape) == 2 else ', 3'})")
             if arr is not None and arr.dtype.kind not in "fiu":  # (strings: numpy's bare ValueError in the scoring)
                 raise EvaluationError(f"{self.pred_path}: {key} must hold numbers, got {arr.dtype}")
+        depth_unit = self.pred.attrs.get("depth_unit")
+        if "depth_m" in self.pred.extras and depth_unit is not None and depth_unit != "m":
+            # (it was scored as metres all the same: a depth in mm 1000 times off, without a word)
+            raise EvaluationError(f"{self.pred_path}: attribute depth_unit is {depth_unit!r}, but depth_m is depth in "
+                                  "metres (the README's result file): store it in metres, depth_unit \"m\"")
 
         if check_names:
             problem = sequence_name_mismatch({"data": self.data_path, "GT": self.gt_path},

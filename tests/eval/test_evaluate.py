@@ -1069,6 +1069,23 @@ def test_depth_hook(seq, tmp_path):
         assert (tmp_path / "out3" / rel).read_bytes()[:8] == PNG
 
 
+
+def test_a_depth_m_of_another_stated_unit_is_refused(seq, tmp_path):
+    """``depth_m`` is metres, whatever the file's ``depth_unit`` said: another tool's depth in millimetres, saying
+    so, was scored 1000 times off without a word. A unit other than "m" is refused, naming the file and attribute."""
+    k = 16
+    for unit, depth in (("m", 5.5), (None, 5.5), ("mm", 5500.0)):
+        attrs = {"method": "theirs"} if unit is None else {"method": "theirs", "depth_unit": unit}
+        pred = make_pred(tmp_path / f"{unit}.h5", seq["data"], 1, lambda k, t0, t1: V, attrs=attrs,
+                         extras={"depth_m": np.full((k, H, W), depth, np.float32)})
+        if unit == "mm":
+            with pytest.raises(EvaluationError, match=r"mm\.h5: attribute depth_unit is 'mm', but depth_m is depth "
+                                                      r"in metres"):
+                run(seq, pred, tmp_path / "out_mm")
+            assert not (tmp_path / "out_mm" / "metrics.json").exists()
+        else:
+            assert run(seq, pred, tmp_path / f"out_{unit}")["depth"]["10"] == pytest.approx(0.5)
+
 def test_dense_depth_maps_are_read_a_window_at_a_time(seq, tmp_path, monkeypatch):
     """The evaluation read a result's extras whole, the egomotion solvers' dense (K, H, W) inverse depth included:
     0.36 MB a window at 260 x 346, held for the whole run (2,169 windows of an indoor_flying-length file: 1.05 GB
