@@ -378,7 +378,9 @@ def test_demo_an_evaluation_that_scores_no_window_is_a_note(demo_on_a_section, t
     assert json.loads((folder / "metrics.json").read_text())["flow_not_evaluated"]["status_counts"] == {
         "outside_section": 5}
     table = _tables(tmp_path, [name])
-    assert f"| dt = 1 frame | {METHOD_PATCH} |" in table and f"| dt = 4 frames | {METHOD_PATCH} |" not in table
+    # (the dt = 4 row's cells are '-', and the caption says why: cmax tables keeps an evaluation that scored nothing)
+    assert f"| dt = 1 frame | {METHOD_PATCH} |" in table and f"| dt = 4 frames | {METHOD_PATCH} | - | - |" in table
+    assert "A '-' cell: evaluated, no window scored (outside_section 5)" in table
 
 
 def test_demo_mvsec_data_without_frame_windows_is_skipped_before_anything_is_solved(demo_on_a_section, tmp_path,
