@@ -2032,7 +2032,7 @@ def _add_baseline(p: argparse.ArgumentParser) -> None:
     p.add_argument("--like", required=True, metavar="RESULT.h5",
                    help="result file whose windows the baseline takes (e.g. cmax predict --model egodepth)")
     src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--train-gt", nargs="+", metavar="GT",
+    src.add_argument("--train-gt", nargs="+", action="extend", metavar="GT",
                      help="*_gt.hdf5 of the training sequences: their mean depth and mean camera velocity")
     src.add_argument("--train-stats", metavar="STATS.json",
                      help="those statistics as saved by --save-stats (e.g. learned/checkpoints/"
@@ -2142,7 +2142,7 @@ def _run_demo(args) -> int:
 
 def _add_trajectory(p: argparse.ArgumentParser) -> None:
     p.add_argument("--gt", required=True, metavar="GT", help="*_gt.hdf5 with the camera poses (davis/left/pose)")
-    p.add_argument("--pred", required=True, nargs="+", metavar="LABEL=RESULT.h5",
+    p.add_argument("--pred", required=True, nargs="+", action="extend", metavar="LABEL=RESULT.h5",
                    help="egomotion result files (cmax solve --method egomotion|stereo-egomotion, cmax predict "
                         "--model egodepth, cmax baseline), each as LABEL=FILE (or FILE: labelled by its name); "
                         "append :gt to rescale a monocular result's translations to the GT lengths "

@@ -194,6 +194,11 @@ def test_cli_trajectory_bare_path_with_an_equals_sign(seq, tmp_path, capsys):
         assert "cmax trajectory: exact: " in capsys.readouterr().out
     assert main(["trajectory", "--gt", str(seq["gt"]), "--pred", f"net={exact}:gt", "--out", str(out)]) == 0
     assert "cmax trajectory: net: " in capsys.readouterr().out
+    # --pred given twice: both (the second one replaced the first)
+    assert main(["trajectory", "--gt", str(seq["gt"]), "--pred", f"a={exact}", "--pred", f"b={exact}", "--out",
+                 str(out)]) == 0
+    said = capsys.readouterr().out
+    assert "cmax trajectory: a: " in said and "cmax trajectory: b: " in said
 
 
 @pytest.mark.parametrize("key", ["angular_velocity_rad_per_s", "linear_velocity"])
