@@ -79,6 +79,11 @@ def trajectory_from_result(result_path: str | os.PathLike, gt_path: str | os.Pat
             raise ValueError(f"{result_path}: {key} has shape {res.extras[key].shape}, expected ({len(res)}, 3)")
         if res.extras[key].dtype.kind not in "fiu":  # (strings: numpy's ValueError, naming neither file nor key)
             raise ValueError(f"{result_path}: {key} must hold numbers, got {res.extras[key].dtype}")
+    unit = str(res.attrs.get("linear_velocity_unit", ""))
+    if scale == "metric" and unit.startswith("unit"):  # (the monocular solver's: a direction without a length)
+        warnings.warn(f"{result_path}: linear_velocity is a monocular direction without a scale "
+                      f"(linear_velocity_unit {unit!r}), so its trajectory takes steps of 1 m per second of window; "
+                      "rescale it to the GT's lengths (cmax trajectory --pred LABEL=FILE:gt, scale='gt')", stacklevel=2)
     with MvsecGT(gt_path) as gt:  # (the poses are all it reads: the file is closed again)
         if not gt.has("pose"):
             raise ValueError(f"{gt_path}: davis/left/pose: missing key (the GT trajectory)")

@@ -296,3 +296,20 @@ def test_check_names_must_be_a_bool(tmp_path):
     for bad in ("no", "", 0, None):
         with pytest.raises(ValueError, match=r"^check_names must be True or False, got "):
             trajectory_from_result(tmp_path / "missing.h5", tmp_path / "missing_gt.hdf5", check_names=bad)
+
+
+def test_a_monocular_result_chained_as_metric_is_warned_of(seq, tmp_path):
+    """A monocular result's linear_velocity is a unit vector: chained without the GT scale its trajectory takes
+    steps of 1 m per second of window, silently; it is warned of, and not with the GT scale."""
+    import warnings
+
+    unit = {"linear_velocity_unit": "unit vector (direction only; monocular scale |v| = 1)"}
+    mono = _gt_result(seq, tmp_path / "mono.h5", attrs=unit)
+    with pytest.warns(UserWarning, match=r"mono\.h5: linear_velocity is a monocular direction without a scale .*"
+                                         r"--pred LABEL=FILE:gt"):
+        trajectory_from_result(mono, seq["gt"])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        trajectory_from_result(mono, seq["gt"], scale="gt")
+        trajectory_from_result(_gt_result(seq, tmp_path / "metric.h5", attrs={"linear_velocity_unit": "m/s"}),
+                               seq["gt"])
