@@ -363,7 +363,8 @@ def _render(groups: list[tuple[str, int]], subs: list[str], blocks: list[tuple[s
         return (text + f"\n\n{caption}" if caption else text) + "\n"
     if fmt == "latex":
         ncols = 1 + len(subs)
-        lines = [r"\begin{tabular}{l" + "c" * len(subs) + "}", r"\toprule"]
+        lines = [r"% needs \usepackage{booktabs} (\toprule, \midrule, \cmidrule, \bottomrule)",
+                 r"\begin{tabular}{l" + "c" * len(subs) + "}", r"\toprule"]
         top = [""]
         rules = []
         col = 2

@@ -63,7 +63,8 @@ def test_flow_table_latex():
     assert r"Method & AEE & \% Outlier" in text
     assert r"\multicolumn{9}{l}{dt = 4 frames} \\" in text
     assert r"Zhu et al. 2019 (published) & 0.32 & 0.0 & 0.58 & 0.0 & 1.02 & 4.0 & 0.87 & 3.0 \\" in text
-    assert text.count(r"\midrule") == 2
+    assert text.count(r"\midrule") == 3  # (two, and the comment naming the package)
+    assert text.startswith("% needs \\usepackage{booktabs}")  # (its rules are booktabs')
     with pytest.raises(TableError, match="unknown table format"):
         flow_table([], "html")
 
