@@ -659,7 +659,8 @@ def format_info(facts: dict) -> list[str]:
         return lines + [f"  warning: {w}" for w in facts.get("warnings", [])]
     if kind == "result":
         flagged = ", ".join(f"{k} {v}" for k, v in sorted(facts["flagged"].items()))
-        lines = [f"{path}: result file, method {facts['method']}",
+        lines = [f"{path}: result file, " + ("no method attribute" if facts["method"] is None
+                                             else f"method {facts['method']}"),
                  f"  {_count(facts['windows'], 'window', thousands=False)}{_seconds(facts)}"
                  f"{_size(facts['sensor_size'])}",
                  f"  ok {facts['ok']}" + (f"; flagged: {flagged}" if flagged else "")]

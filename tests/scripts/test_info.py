@@ -658,3 +658,15 @@ def test_every_unit_of_a_result_is_shown(files, tmp_path, capsys):
     rc, out, err = cli(capsys, pred, "--json")
     facts = json.loads(out)
     assert rc == 0 and all(facts[key] == value for key, value in units.items()), facts
+
+
+def test_a_result_without_a_method_attribute_says_so(files, tmp_path, capsys):
+    """A result written by another tool without ``method`` was described as "method None"."""
+    import shutil
+
+    pred = shutil.copy(files["pred"], tmp_path / "other.h5")
+    with h5py.File(pred, "r+") as f:  # (as a file written with plain h5py holds them: no attrs_json either)
+        del f.attrs["method"], f.attrs["attrs_json"]
+    rc, out, err = cli(capsys, pred)
+    assert rc == 0, err
+    assert out.splitlines()[0] == f"{pred}: result file, no method attribute" and "None" not in out
