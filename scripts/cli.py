@@ -1470,7 +1470,12 @@ def _no_file_above(path, option: str, folder: bool = False) -> None:
     "Permission denied" of a temporary file's name."""
     target = Path(path).absolute()
     for above in ([target] if folder else []) + list(target.parents):
-        if above.exists():
+        try:
+            there = above.exists()
+        except PermissionError:  # (a folder above it this user may not enter: a bare "[Errno 13] ... PATH")
+            raise CliError(f"{option} {path}: cannot reach {above} (no permission to enter a folder above it); "
+                           f"choose another {option}") from None
+        if there:
             if not above.is_dir():
                 raise CliError(f"{option} {path}: {above} is a file, so no folder can be made there")
             if not _can_write_in(above):

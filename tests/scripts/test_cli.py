@@ -878,6 +878,25 @@ def test_an_output_file_system_that_cannot_be_written_is_said_so(tmp_path, capsy
             "choose another --out\n"), err
 
 
+def test_an_out_below_a_folder_this_user_cannot_enter_names_the_option(tmp_path, capsys, monkeypatch):
+    """A folder above --out that this user may not enter (Path.exists raises PermissionError there) was a bare
+    "[Errno 13] Permission denied: PATH" naming no option. (Root enters every folder: the denial is stood in for.)"""
+    src = _npz(tmp_path)
+    locked = tmp_path / "locked"
+    exists = Path.exists
+
+    def denied(self, *args, **kwargs):
+        if self == locked / "deeper":
+            raise PermissionError(13, "Permission denied", str(self))
+        return exists(self, *args, **kwargs)
+
+    monkeypatch.setattr(Path, "exists", denied)
+    out = locked / "deeper" / "r.h5"
+    rc, _, err = _run(capsys, src, "--out", out)
+    assert rc == 2 and err == (f"cmax: error: --out {out}: cannot reach {locked / 'deeper'} (no permission to enter "
+                               "a folder above it); choose another --out\n"), err
+
+
 def test_real_recording_every_window_with_min_window_events(tmp_path, capsys):
     """The bundled recording, every 30 ms window solved on the 2,000 events centred on it (the demo's
     settings): on each window's own events the flow lowers the loss and sharpens the image of warped
