@@ -50,6 +50,7 @@ monocular depth as ``relative_inverse_depth``).
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import asdict, dataclass, field
 
@@ -58,7 +59,7 @@ from scipy.optimize import minimize
 
 from ._config import check_field_types
 from .camera import CameraError, PinholeCamera
-from .events import Events, check_events, check_window, distinct_pixels
+from .events import Events, check_events, check_window, distinct_pixels, without_hot_pixels
 from .fused_bfgs import minimize_linear_field
 from .gyro import NO_GYRO
 from .motion_models import DenseRigidBasis, RigidField, RotationField, rotation_basis
@@ -95,7 +96,9 @@ class EgomotionConfig:
     min_events: fewer events (and always fewer than 2) -> ``too_few_events``. min_pixels: events on fewer
         distinct pixels -> ``too_few_pixels`` (a hot pixel or a line of them: no motion can be read from
         that, and the 6-DoF model's per-patch depths would otherwise spread such events apart and call it
-        motion; 0: off).
+        motion; 0: off). hot_pixel_factor: events of pixels holding more than this many times the mean events of
+        the window's pixels (hot pixels) are dropped before the window is solved
+        (:func:`cmax.events.without_hot_pixels`; 0: off).
         min_improvement: relative loss decrease below which
         a window is ``no_motion``. score_max_events: events (stride subsample, 0 = all) of the
         full-resolution ``loss_before`` / ``loss_after`` (the same as the last rotation level's by default,
@@ -158,6 +161,7 @@ class EgomotionConfig:
     search_scale: float = 0.25
     min_events: int = 100
     min_pixels: int = 32
+    hot_pixel_factor: float = 50.0
     min_improvement: float = 0.02
     score_max_events: int = 8000
     depth_patch_sizes: tuple[int, ...] = (64, 32)
@@ -229,6 +233,9 @@ class EgomotionConfig:
             raise ValueError("init_patch_size, init_directions and init_min_events must be >= 1")
         if self.min_pixels < 0:
             raise ValueError(f"min_pixels must be >= 0 (0: off), got {self.min_pixels}")
+        if not (self.hot_pixel_factor >= 0 and math.isfinite(self.hot_pixel_factor)):
+            raise ValueError(f"EgomotionConfig.hot_pixel_factor must be a finite number >= 0 (0: off), got "
+                             f"{self.hot_pixel_factor!r}")
         if self.min_events < 0:
             raise ValueError(f"min_events must be >= 0, got {self.min_events}")
         if self.warm_chain < 0:
@@ -307,6 +314,7 @@ class _Window:
     pol: np.ndarray
     duration: float
     cache: dict = field(default_factory=dict)  # canvas coordinates and normalisation per (scale, subsample)
+    events: Events | None = None  # the events solved on (the window's, less its hot pixels')
 
 
 class RotationSolver:
@@ -355,6 +363,8 @@ class RotationSolver:
         check_window(events, t0_s, t1_s, self.shape)
         if not duration > 0 or (n > 1 and events.t[-1] <= events.t[0]):
             return "zero_duration"
+        events = without_hot_pixels(events, self.shape[1], self.config.hot_pixel_factor)
+        n = len(events)
         if n < max(2, self.config.min_events):  # one event holds no motion, whatever min_events / min_pixels say
             return "too_few_events"
         if distinct_pixels(events, self.shape[1], self.config.min_pixels) < self.config.min_pixels:
@@ -366,7 +376,8 @@ class RotationSolver:
             rng = np.random.default_rng(c.dither_seed)
             x = x + (rng.random(n) - 0.5) * c.dither
             y = y + (rng.random(n) - 0.5) * c.dither
-        return _Window(x, y, (events.t - float(t0_s)) / duration, (events.p <= 0).astype(np.int64), duration)
+        return _Window(x, y, (events.t - float(t0_s)) / duration, (events.p <= 0).astype(np.int64), duration,
+                       events=events)
 
     def _corner_peak(self) -> np.ndarray:
         """(3,) the largest rotational flow (px) at the sensor's corners per rad about each axis."""
@@ -732,7 +743,7 @@ class EgomotionSolver(RotationSolver):
                 return self._flagged(NO_GYRO, len(events), start, t0_s, t1_s)
             known = rate * win.duration  # rad per window
         fixed = known is not None
-        init = (self._flow_start(events, t0_s, t1_s, win, counter, known) if self.config.rigid_init == "flow"
+        init = (self._flow_start(win.events, t0_s, t1_s, win, counter, known) if self.config.rigid_init == "flow"
                 else None)
         if init is not None:
             w0, d0, r0, its = init

@@ -48,6 +48,7 @@ __all__ = [
     "time_windows",
     "txt_time_dtype",
     "normalised_time",
+    "without_hot_pixels",
 ]
 
 
@@ -839,3 +840,30 @@ def distinct_pixels(events: Events, width: int, enough: int) -> int:
         if count >= enough:
             return count
     return count
+
+
+def without_hot_pixels(events: Events, width: int, factor: float) -> Events:
+    """The events less those of hot pixels: pixels holding more than ``factor`` times the mean count of the
+    pixels the window's events fall on (integer parts of ``x``, ``y`` on a sensor ``width`` wide; ``factor``
+    0: off, the events as given).
+
+    A pixel that fires regardless of the scene is no motion's image, yet it dominated the timestamp loss: one
+    such pixel holding 5 % of a simulated 30 ms window's events (346 x 260) made the patch solver return zero
+    flow, and one with 50 % made the egomotion solvers call the window ``no_motion``; without its events the
+    same window was solved as before. An ordinary window's busiest pixel holds 4-8 times the mean (the
+    simulator's windows and ``tests/data/davis346_sample.npz``'s), so the solvers' default (50) leaves such
+    windows as they are. A window whose events all fall on a few pixels keeps them (each holds about the mean)
+    and is flagged ``too_few_pixels`` by the solvers as before.
+    """
+    n = len(events)
+    if not factor > 0 or n == 0:
+        return events
+    idx = events.y.astype(np.int64) * int(width) + events.x.astype(np.int64)
+    counts = np.bincount(idx)
+    active = int(np.count_nonzero(counts))
+    hot = counts > factor * (n / active)
+    if not hot.any():
+        return events
+    keep = ~hot[idx]
+    return Events(events.x[keep], events.y[keep], events.t[keep], events.p[keep], events.sensor_size)
+

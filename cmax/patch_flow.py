@@ -60,7 +60,7 @@ from scipy.optimize import minimize
 from threadpoolctl import ThreadpoolController
 
 from ._config import check_field_types
-from .events import Events, check_events, check_window, distinct_pixels
+from .events import Events, check_events, check_window, distinct_pixels, without_hot_pixels
 from .loss_kernels import TimestampLoss, _image_shape, splat
 from .patch_model import MODELS, PatchGrid, PatchSampler
 from .patch_scores import constant_patch_scores, patch_scores
@@ -125,6 +125,9 @@ class PatchFlowConfig:
     min_events: windows with fewer events (and always those of fewer than 2) are flagged ``too_few_events``;
         min_pixels: windows whose events fall on fewer distinct pixels (a hot pixel, a line of them) are
         flagged ``too_few_pixels`` (0: off).
+    hot_pixel_factor: events of pixels holding more than this many times the mean events of the window's
+        pixels (hot pixels: they fire regardless of motion and dominated the loss) are dropped before the
+        window is solved (:func:`cmax.events.without_hot_pixels`; 0: off).
     min_events_per_patch: finer grids are solved only while their patches hold, on average over the
         patches with events, at least this many events (sparse windows keep a coarser field).
     min_improvement: a solution that lowers the loss by less than this fraction of its zero-flow value
@@ -209,6 +212,7 @@ class PatchFlowConfig:
     ftol: float = 1e-6
     min_events: int = 100
     min_pixels: int = 32
+    hot_pixel_factor: float = 50.0
     min_improvement: float = 0.05
     min_sharpening: float = 1.0
     min_events_per_patch: float = 20.0
@@ -284,6 +288,9 @@ class PatchFlowConfig:
             raise ValueError("final_context_rings and no_motion_exit_ratio must be >= 0")
         if not self.min_pixels >= 0:
             raise ValueError(f"min_pixels must be >= 0 (0: off), got {self.min_pixels}")
+        if not (self.hot_pixel_factor >= 0 and math.isfinite(self.hot_pixel_factor)):
+            raise ValueError(f"PatchFlowConfig.hot_pixel_factor must be a finite number >= 0 (0: off), got "
+                             f"{self.hot_pixel_factor!r}")
         # (each was taken: a negative event count as 0, all events or no minimum; a negative min_improvement
         # reported a solution that raised the loss as motion, one above 1 reported no motion for every window; a
         # negative gain switched a patch or a block to a flow that scores worse; a negative
@@ -814,19 +821,21 @@ class PatchFlowSolver:
         h, w = self.shape
         final_grid = PatchGrid(self.shape, float(c.patch_size), c.model)
         gh, gw = final_grid.grid_shape
-        n = len(events)
+        n = num_events = len(events)
         duration = float(t1_s) - float(t0_s)
 
         def flagged(status: str) -> FlowResult:
             return FlowResult(float(t0_s), float(t1_s), np.zeros((2, h, w), np.float32),
                               np.zeros((2, gh, gw), np.float32), float("nan"), float("nan"), 0, 0,
-                              time.perf_counter() - start, status, n)
+                              time.perf_counter() - start, status, num_events)
 
         if events.sensor_size is not None and tuple(events.sensor_size) != self.shape:
             raise ValueError(f"events' sensor size {events.sensor_size} does not match the solver's {self.shape}")
         check_window(events, t0_s, t1_s, self.shape)
         if not duration > 0 or (n > 1 and events.t[-1] <= events.t[0]):
             return flagged("zero_duration")
+        events = without_hot_pixels(events, w, c.hot_pixel_factor)
+        n = len(events)  # (the events solved on; the result's num_events stays the window's)
         if n < max(2, c.min_events):  # one event holds no motion, whatever min_events / min_pixels say (0: off)
             return flagged("too_few_events")
         if distinct_pixels(events, w, c.min_pixels) < c.min_pixels:
@@ -918,7 +927,7 @@ class PatchFlowSolver:
         dense = dense / duration
         return FlowResult(float(t0_s), float(t1_s), dense.astype(np.float32),
                           (params / duration).astype(np.float32), loss_before, loss_after, iterations,
-                          counter[0], time.perf_counter() - start, "ok", n)
+                          counter[0], time.perf_counter() - start, "ok", num_events)
 
 
 def patches_at_flow_bound(patch_flow_px_per_s, t0_s, t1_s, bound_px: float) -> np.ndarray:

@@ -117,7 +117,7 @@ from scipy.optimize import minimize
 
 from .camera import CameraError, PinholeCamera
 from .egomotion import EgomotionConfig, EgomotionResult, EgomotionSolver
-from .events import Events, EventsError, _time_bound, check_events, check_window
+from .events import Events, EventsError, _time_bound, check_events, check_window, without_hot_pixels
 from .loss_kernels import sample, splat
 from .motion_models import rotation_basis, translation_basis
 from .patch_flow import _blas_controller
@@ -450,6 +450,9 @@ class StereoEgomotionSolver:
             return mono
         right = self._right_events(t0_s, t1_s) if right_events is None else right_events
         self.right.check_sensor_size(right.sensor_size)
+        # (the stereo step's images and refinement, as the monocular solve, without hot pixels' events)
+        events = without_hot_pixels(events, self.left.sensor_size[1], self.config.hot_pixel_factor)
+        right = without_hot_pixels(right, self.right.sensor_size[1], self.config.hot_pixel_factor)
         if len(right) < max(1, self.config.min_events):
             return mono if static else replace(mono, status="no_right_events", seconds=time.perf_counter() - start)
         duration = float(t1_s) - float(t0_s)

@@ -520,3 +520,29 @@ def test_config_integers_must_fit_64_bits():
         with pytest.raises(ValueError, match=message):
             EgomotionConfig(**kw)
     assert EgomotionConfig(rigid_max_iter=(100, 2 ** 63 - 1), eps=1e30).eps == 1e30  # (a float may be large)
+
+
+def test_a_hot_pixel_does_not_hide_the_rotation():
+    """A pixel firing at random times with half of the window's events made both solvers call a rotating
+    window ``no_motion``; its events are dropped first (``hot_pixel_factor``): the answer is the clean window's."""
+    win = make_window("rotation", SHAPE, omega=0.02, max_events=15000, seed=2)
+    e = win.events
+    n = len(e)
+    pixel = (float(e.x[0]) + 1.0, float(e.y[0]))  # (any pixel: the clean window's own events there go too)
+    t = np.concatenate([e.t, np.random.default_rng(0).uniform(win.t0_s, win.t1_s, n)])
+    order = np.argsort(t, kind="stable")
+    hot = from_arrays(np.concatenate([e.x, np.full(n, pixel[0], np.float32)])[order],
+                      np.concatenate([e.y, np.full(n, pixel[1], np.float32)])[order], t[order],
+                      np.concatenate([e.p, np.ones(n, np.int8)])[order], sensor_size=SHAPE)
+    own = ~((e.x == pixel[0]) & (e.y == pixel[1]))
+    clean = from_arrays(e.x[own], e.y[own], e.t[own], e.p[own], sensor_size=SHAPE)
+    for solver in (RotationSolver(CAM), EgomotionSolver(CAM)):
+        r = solver.solve(hot, win.t0_s, win.t1_s)
+        assert r.status == "ok" and r.num_events == 2 * n
+        np.testing.assert_array_equal(r.angular_velocity_rad_per_s,
+                                      solver.solve(clean, win.t0_s, win.t1_s).angular_velocity_rad_per_s)
+        assert abs(r.angular_velocity_rad_per_s[2] + 0.02) < 0.002  # the roll (about the image centre)
+    off = RotationSolver(CAM, EgomotionConfig(hot_pixel_factor=0.0)).solve(hot, win.t0_s, win.t1_s)
+    assert off.status == "no_motion"  # what the filter prevents
+    with pytest.raises(ValueError, match="hot_pixel_factor"):
+        EgomotionConfig(hot_pixel_factor=-1.0)

@@ -683,3 +683,31 @@ def test_direct_construction_validates():
         Events(x32, y32, t, np.zeros(4, np.int8))
     with pytest.raises(EventsError, match="different lengths"):
         Events(x32, y32[:3], t, p8)
+
+
+def test_without_hot_pixels_drops_only_pixels_far_above_the_mean():
+    ev = E.load_npz(DATA, sensor_size=(260, 346))
+    t0 = float(ev.t[0])
+    # ordinary windows (the bundled recording's busiest pixel holds 4-7 times the mean) are returned as given
+    for k in range(0, 70, 10):
+        win = ev.slice_time(t0 + 0.03 * k, t0 + 0.03 * (k + 1))
+        assert E.without_hot_pixels(win, 346, 50.0) is win
+    # a pixel firing as often as all the others together: its events go, all others stay, in order
+    win = ev.slice_time(t0, t0 + 0.03)
+    n = len(win)
+    rng = np.random.default_rng(0)
+    t = np.concatenate([win.t, np.sort(rng.uniform(t0, t0 + 0.03, n))])
+    order = np.argsort(t, kind="stable")
+    x = np.concatenate([win.x, np.full(n, 5.0, np.float32)])[order]
+    y = np.concatenate([win.y, np.full(n, 7.0, np.float32)])[order]
+    p = np.concatenate([win.p, np.ones(n, np.int8)])[order]
+    hot = E.from_arrays(x, y, t[order], p, sensor_size=(260, 346))
+    kept = E.without_hot_pixels(hot, 346, 50.0)
+    own = ~((win.x == 5) & (win.y == 7))
+    np.testing.assert_array_equal(kept.t, win.t[own])
+    np.testing.assert_array_equal(kept.x, win.x[own])
+    assert E.without_hot_pixels(hot, 346, 0.0) is hot  # 0: off
+    # events on a few pixels only each hold the mean: kept (the solvers flag them too_few_pixels)
+    few = E.from_arrays(np.tile(np.arange(3, dtype=np.float32), 100), np.zeros(300, np.float32),
+                        np.linspace(0, 0.01, 300), np.ones(300), sensor_size=(260, 346))
+    assert E.without_hot_pixels(few, 346, 50.0) is few

@@ -716,3 +716,37 @@ def test_patch_grid_refuses_a_shape_or_patch_size_that_is_none():
     assert grid.shape == (40, 50) and grid.grid_shape == (3, 4) and grid == PatchGrid((40, 50), 16.0)
     assert grid.dense(np.ones((2, 3, 4))).shape == (2, 40, 50)
     assert PatchGrid((40, 50), 1).grid_shape == (40, 50)
+
+
+def _with_hot_pixel(win, share, seed=0):
+    """``win``'s events plus a pixel none of them is on firing at random times, ``share`` of the result's events."""
+    e = win.events
+    h, w = e.sensor_size
+    taken = np.zeros(h * w, bool)
+    taken[e.y.astype(np.int64) * w + e.x.astype(np.int64)] = True
+    pixel = int(np.flatnonzero(~taken)[0])
+    n = int(round(len(e) * share / (1 - share)))
+    t = np.concatenate([e.t, np.random.default_rng(seed).uniform(win.t0_s, win.t1_s, n)])
+    order = np.argsort(t, kind="stable")
+    x = np.concatenate([e.x, np.full(n, pixel % w, np.float32)])[order]
+    y = np.concatenate([e.y, np.full(n, pixel // w, np.float32)])[order]
+    p = np.concatenate([e.p, np.ones(n, np.int8)])[order]
+    return from_arrays(x, y, t[order], p, sensor_size=(h, w))
+
+
+def test_a_hot_pixel_does_not_hide_the_motion():
+    """A pixel firing regardless of the scene dominated the loss: with 10 % of the window's events on it the
+    solver returned zero flow ("ok": no motion explained the events better). Its events are dropped first
+    (``hot_pixel_factor``), so the window's flow is that of the window without it."""
+    win = make_window("translation", SHAPE, flow=(3.0, -1.0), max_events=15000, seed=2)
+    clean = PatchFlowSolver(SHAPE).solve(win.events, win.t0_s, win.t1_s)
+    assert np.median(clean.flow_px_per_s[0]) * (win.t1_s - win.t0_s) > 2.0
+    hot = _with_hot_pixel(win, 0.1)
+    result = PatchFlowSolver(SHAPE).solve(hot, win.t0_s, win.t1_s)
+    assert result.status == "ok" and result.num_events == len(hot)
+    np.testing.assert_array_equal(result.flow_px_per_s, clean.flow_px_per_s)
+    off = PatchFlowSolver(SHAPE, PatchFlowConfig(hot_pixel_factor=0.0)).solve(hot, win.t0_s, win.t1_s)
+    assert np.all(off.flow_px_per_s == 0)  # what the filter prevents
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="hot_pixel_factor"):
+            PatchFlowConfig(hot_pixel_factor=bad)

@@ -73,3 +73,29 @@ def test_refinement_from_rest_finds_motion_the_monocular_solve_missed():
     plain = StereoEgomotionSolver(CAM, right_cam, right, refine_motion=False)
     plain.mono.solve = lambda events, t0, t1: missed
     assert plain.solve(left, 0.0, 1.0).status == NO_MOTION_DEPTH
+
+
+def _plus_hot_pixel(events, pixel, seed):
+    """``events`` and as many again on ``pixel`` (x, y) at random times: a hot pixel."""
+    from cmax.events import from_arrays
+
+    n = len(events)
+    t = np.concatenate([events.t, np.random.default_rng(seed).uniform(0.0, 1.0, n)])
+    order = np.argsort(t, kind="stable")
+    return from_arrays(np.concatenate([events.x, np.full(n, pixel[0], np.float32)])[order],
+                       np.concatenate([events.y, np.full(n, pixel[1], np.float32)])[order], t[order],
+                       np.concatenate([events.p, np.ones(n, np.int8)])[order], sensor_size=SHAPE)
+
+
+def test_hot_pixels_do_not_enter_the_matched_depth():
+    """The monocular solve drops hot pixels' events (``hot_pixel_factor``); the stereo step's images and
+    refinement do too, on both cameras: a hot pixel in each, with half of its window's events, leaves the
+    matched depth as it is without them."""
+    left, right = _barely_moving()
+    free = [(x, y) for x in range(60, 200) for y in (85, 90, 95)
+            if not np.any((left.x == x) & (left.y == y)) and not np.any((right.x == x) & (right.y == y))]
+    hot_left, hot_right = _plus_hot_pixel(left, free[0], 1), _plus_hot_pixel(right, free[-1], 2)
+    clean = StereoEgomotionSolver(CAM, RIGHT, right).solve(left, 0.0, 1.0)
+    r = StereoEgomotionSolver(CAM, RIGHT, hot_right).solve(hot_left, 0.0, 1.0)
+    assert r.status == clean.status == NO_MOTION_DEPTH and r.num_events == 2 * len(left)
+    np.testing.assert_array_equal(r.inverse_depth, clean.inverse_depth)
