@@ -41,7 +41,8 @@ Bad windows never stop a run; they are recorded with zero flow, NaN losses and a
   distinct pixels (a hot pixel or a few of them);
 * ``invalid_events: <message>``: the window's events hold invalid values
   (:class:`cmax.events.EventValuesError`: NaN/inf, a polarity that is no encoding, times out of
-  order); the message names the file, key and rows where the source does;
+  order), those the driver reads or those the solver reads itself (the stereo solver's right
+  window); the message names the file, key and rows where the source does;
 * ``error: <ExceptionType>: <message>``: the solver raised (or returned something unusable).
 
 Input that is wrong for the whole run raises :class:`DriverError` (a ``ValueError``) with a clear
@@ -290,7 +291,7 @@ def solve_window(solver: Callable, source: EventSource, window: Window, sensor_s
             events = dataclasses.replace(events, sensor_size=tuple(sensor_size))
     except (EventsError, OSError, ValueError) as exc:
         # a source may wrap the events' own error (cmax.mvsec names the file, key and rows)
-        if isinstance(exc, EventValuesError) or isinstance(exc.__cause__, EventValuesError):
+        if _invalid_values(exc):
             return _flagged(window, sensor_size, _one_line(f"invalid_events: {exc}"), n,
                             time.perf_counter() - start)
         raise DriverError(f"events [{window.e0}, {window.e1}) of window [{window.t0_s!r}, {window.t1_s!r}): "
@@ -317,8 +318,15 @@ def solve_window(solver: Callable, source: EventSource, window: Window, sensor_s
     except Exception as exc:  # a bad window never stops the run
         if interrupts.carries(exc):  # a Ctrl-C inside a compiled kernel: the run stops
             raise KeyboardInterrupt from exc
-        status = _one_line(f"error: {type(exc).__name__}: {exc}")
+        # events the solver reads itself (the stereo solver's right window) are the window's events too
+        status = _one_line(f"invalid_events: {exc}" if _invalid_values(exc) else f"error: {type(exc).__name__}: {exc}")
         return _flagged(window, sensor_size, status, n, time.perf_counter() - start)
+
+
+def _invalid_values(exc: BaseException) -> bool:
+    """An :class:`~cmax.events.EventValuesError`, or a source's error wrapping one (``cmax.mvsec`` names the
+    file, key and rows): the window is ``invalid_events``."""
+    return isinstance(exc, EventValuesError) or isinstance(exc.__cause__, EventValuesError)
 
 
 # -- part files ---------------------------------------------------------------------------------------

@@ -766,6 +766,45 @@ def test_invalid_event_values_flag_their_window_and_the_run_goes_on(tmp_path, ki
     assert s["status_counts"] == {"invalid_events": 1} and s["first_messages"] == {"invalid_events": (1, r.status[1])}
 
 
+@dataclass
+class _SecondCameraSolver:
+    """Reads a second camera's window itself (as the stereo solver reads the right camera's), then solves as
+    ``fake_solver``."""
+
+    path: str
+
+    def __call__(self, events, t0_s, t1_s, sensor_size):
+        from cmax.mvsec import MvsecData
+
+        MvsecData(self.path, "right", sensor_size=SIZE).events_between_times(t0_s, t1_s)
+        return fake_solver(events, t0_s, t1_s, sensor_size)
+
+
+def test_invalid_values_in_a_window_the_solver_reads_are_invalid_events(tmp_path):
+    # the stereo solver reads the right camera's window itself: a NaN or a polarity 5 there was recorded
+    # "error: MvsecFormatError: ...", where the same row of the left camera's window is "invalid_events: ..."
+    import h5py
+
+    ev = _events(600, 0.03)
+    rows = np.stack([ev.x, ev.y, ev.t, ev.p], axis=1).astype(np.float64)
+    right = rows.copy()
+    right[300, 0] = np.nan
+    right[500, 3] = 5.0
+    path = tmp_path / "s_data.hdf5"
+    with h5py.File(path, "w") as f:
+        f["davis/left/events"] = rows
+        f["davis/right/events"] = right
+    windows = [Window(float(ev.t[k]), float(ev.t[k + 199]) + 1e-6, k, k + 200) for k in (0, 200, 400)]
+    out = tmp_path / "r.h5"
+    run_windows(_SecondCameraSolver(str(path)), InMemorySource(ev), windows, out, progress=False)
+    r = read_result(out)
+    assert r.status[0] == "ok"
+    assert re.fullmatch(r"invalid_events: .*davis/right/events: rows \[\d+, \d+\): field 'x' holds 1 NaN/inf.*",
+                        r.status[1])
+    assert re.fullmatch(r"invalid_events: .*davis/right/events: .*polarity values .*5\.0.*", r.status[2])
+    assert not r.flow_px_per_s[1:].any() and np.all(np.isnan(r.loss_after[1:]))
+
+
 def test_run_records_writes_resumes_and_checks_its_records(tmp_path):
     from cmax.driver import run_records
     from cmax.result_file import WindowRecord
