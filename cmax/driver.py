@@ -36,7 +36,8 @@ file) as ``previous``. The answers then do not depend on ``jobs`` or on where a 
 Bad windows never stop a run; they are recorded with zero flow, NaN losses and a status:
 
 * ``zero_duration``: ``t1 <= t0``, or all the window's events share one timestamp;
-* ``too_few_events``: fewer than ``min_events`` events (checked before the events are read);
+* ``too_few_events``: fewer than ``min_events`` events (checked before the events are read), and always
+  fewer than 2;
 * ``too_few_pixels`` (the patch and egomotion solvers): the events fall on fewer than ``min_pixels``
   distinct pixels (a hot pixel or a few of them);
 * ``invalid_events: <message>``: the window's events hold invalid values
@@ -302,6 +303,8 @@ def solve_window(solver: Callable, source: EventSource, window: Window, sensor_s
     if tuple(events.sensor_size) != tuple(sensor_size):
         raise DriverError(f"the source's events have sensor size {events.sensor_size}, the run uses "
                           f"{tuple(sensor_size)}")
+    if n < 2:  # (min_events 0 or 1 let it through: no event or one holds no motion, as the solvers say)
+        return _flagged(window, sensor_size, "too_few_events", n, time.perf_counter() - start)
     if events.t[-1] == events.t[0]:
         return _flagged(window, sensor_size, "zero_duration", n, time.perf_counter() - start)
     if (e0, e1) != (int(window.e0), int(window.e1)):  # solved over the events' own time span

@@ -731,6 +731,22 @@ def test_min_window_events_gives_the_window_start_to_solvers_that_take_it():
     assert seen[-1] == (big.t0_s, None)
 
 
+@pytest.mark.parametrize("jobs", [1, 2])
+def test_windows_of_no_or_one_event_are_too_few_events_whatever_min_events(tmp_path, jobs):
+    # min_events 0 (cmax solve --set min_events=0): an empty window stopped the run with an IndexError
+    # (events.t[-1]), and a window of one event was flagged zero_duration although it lasts 30 ms
+    ev = _events(400, 0.1)
+    t = ev.t
+    windows = [Window(t[0], t[200], 0, 200), Window(t[200], t[200] + 1e-6, 200, 200),
+               Window(t[200], t[201], 200, 201), Window(t[201], t[399], 201, 399)]
+    out = tmp_path / "r.h5"
+    run_windows(fake_solver, InMemorySource(ev), windows, out, min_events=0, progress=False, jobs=jobs)
+    r = read_result(out)
+    assert r.status == ("ok", "too_few_events", "too_few_events", "ok")
+    assert list(r.num_events) == [200, 0, 1, 198]
+    assert not r.flow_px_per_s[1:3].any() and np.all(np.isnan(r.loss_after[1:3]))
+
+
 class _BadValuesSource:
     """600 events in three windows; the middle window holds a NaN x (``kind="nan"``) or two swapped
     timestamps (``"unsorted"``), as a corrupt row of a file would."""
