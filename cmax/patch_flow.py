@@ -254,6 +254,10 @@ class PatchFlowConfig:
             raise ValueError("at least one reference time is needed")
         if not all(np.isfinite(t) for t in self.tau_refs):
             raise ValueError(f"tau_refs must be finite, got {self.tau_refs}")
+        if not all(0 <= t <= 1 for t in self.tau_refs):  # (outside, |tau_ref - tau| > 1: the flow's bound by the
+            # margin no longer kept the warped events on the canvas, whose loss drops them)
+            raise ValueError(f"PatchFlowConfig.tau_refs must hold times in [0, 1] (normalised window time: 0 its "
+                             f"start, 1 its end), got {self.tau_refs!r}")
         for name in ("ftol", "min_events", "min_events_per_patch", "search_steps"):
             value = getattr(self, name)
             number = not isinstance(value, bool) and isinstance(value, (int, float, np.integer, np.floating))
@@ -276,6 +280,11 @@ class PatchFlowConfig:
             raise ValueError("eps, smooth_weight and dither must be >= 0 and smooth_eps > 0")
         if not self.canvas_margin_px > 0 or not np.isfinite(self.canvas_margin_px):
             raise ValueError("canvas_margin_px must be a finite number > 0 (it also bounds the flow, px per window)")
+        if max(self.dither) > self.canvas_margin_px:  # (a dither of 1e9 px put every event off the canvas: "ok",
+            # zero flow)
+            raise ValueError(f"PatchFlowConfig.dither must hold amplitudes in [0, canvas_margin_px = "
+                             f"{self.canvas_margin_px}] pixels (a sub-pixel dither; wider, the events leave the "
+                             f"canvas), got {self.dither!r}")
         if self.search_range_px > self.canvas_margin_px:
             raise ValueError("search_range_px must not exceed canvas_margin_px")
         if self.refine_block_px < 0 or not self.refine_min_diff_px >= 0:
@@ -294,8 +303,11 @@ class PatchFlowConfig:
         # (each was taken: a negative event count as 0, all events or no minimum; a negative min_improvement
         # reported a solution that raised the loss as motion, one above 1 reported no motion for every window; a
         # negative gain switched a patch or a block to a flow that scores worse; a negative
-        # affine_max_loss_increase asked the affine field to beat the patch field)
-        for name in ("search_max_events", "propagation_max_events", "search_min_events", "affine_max_loss_increase"):
+        # affine_max_loss_increase asked the affine field to beat the patch field; a negative number of search
+        # refinement or propagation rounds ran none, as 0, and a negative affine_max_residual_px turned the affine
+        # output off, as 0)
+        for name in ("search_max_events", "propagation_max_events", "search_min_events", "affine_max_loss_increase",
+                     "search_refine_rounds", "propagation_rounds", "affine_max_residual_px"):
             if getattr(self, name) < 0:
                 raise ValueError(f"PatchFlowConfig.{name} must be >= 0, got {getattr(self, name)!r}")
         for name in ("min_improvement", "search_min_gain", "refine_min_gain"):

@@ -206,6 +206,28 @@ def test_config_fields_hold_their_declared_types(kwargs, message):
     assert PatchFlowConfig(tau_refs=np.array([0.0, 1.0])).tau_refs == (0.0, 1.0)
 
 
+@pytest.mark.parametrize("kwargs, message", [
+    ({"search_refine_rounds": -1}, r"search_refine_rounds must be >= 0, got -1"),  # (ran no round, as 0)
+    ({"propagation_rounds": -2}, r"propagation_rounds must be >= 0, got -2"),  # (ran no round, as 0)
+    ({"affine_max_residual_px": -1.0}, r"affine_max_residual_px must be >= 0, got -1.0"),  # (off, as 0)
+    ({"tau_refs": (0.0, 2.5)}, r"tau_refs must hold times in \[0, 1\].*got \(0.0, 2.5\)"),
+    ({"tau_refs": (-1.0,)}, r"tau_refs must hold times in \[0, 1\]"),
+    ({"dither": (1e9, 0.7, 0.5, 0.5)}, r"dither must hold amplitudes in \[0, canvas_margin_px = 48\]"),
+    ({"dither": (0.7, 0.7, 0.5, 20.0), "canvas_margin_px": 16, "search_range_px": 16.0},
+     r"dither must hold amplitudes in \[0, canvas_margin_px = 16\]"),
+])
+def test_config_refuses_settings_the_solve_took_as_others(kwargs, message):
+    """Accepted before, each did something else without a word: a negative number of rounds ran none (as 0), a
+    negative affine_max_residual_px turned the affine output off (as 0), a reference time outside the window
+    warped events past the canvas margin (whose bound on the flow keeps them on it only for times in [0, 1]),
+    and a dither of 1e9 px put every event off the canvas (status "ok", zero flow). The bounds themselves hold."""
+    with pytest.raises(ValueError, match=f"PatchFlowConfig.{message}"):
+        PatchFlowConfig(**kwargs)
+    c = PatchFlowConfig(search_refine_rounds=0, propagation_rounds=0, affine_max_residual_px=0.0,
+                        tau_refs=(0.0, 0.5, 1.0), dither=(48.0, 0.0, 0.5, 0.5))
+    assert c.tau_refs == (0.0, 0.5, 1.0) and c.dither[0] == 48.0
+
+
 @pytest.mark.parametrize("name, bound, why", [
     ("search_refine_rounds", 64, "each halves the step"),  # (ran for ever)
     ("propagation_rounds", 1000, "rounds over every patch"),  # (ran for ever)
