@@ -242,6 +242,36 @@ class EgomotionConfig:
             raise ValueError(f"warm_chain must be >= 0 (0: off), got {self.warm_chain}")
         if self.dither_seed < 0:
             raise ValueError(f"EgomotionConfig.dither_seed must be an integer >= 0, got {self.dither_seed!r}")
+        # each was taken and then failed in the solve, or did something else without a word: no reference time
+        # (or one outside the window, past which the margin's bound on the flow no longer keeps the warped events on
+        # the canvas) failed when the solver was made (PatchFlowConfig's check, a traceback of cmax solve --set); a
+        # negative ftol failed at every window ("error: ValueError: ... ftol and xtol >= 0", naming no setting);
+        # a dither of 1e9 px put every event off the canvas (no_motion, loss 0); a negative search_range_px
+        # searched the same grid mirrored; a min_improvement outside [0, 1] called every window ok or none; a
+        # rigid_starts < 1 solved one start; no sweep flow failed at every window (numpy's "zero-size array"), a
+        # sweep_scale of 1e9 likewise (numpy's "Maximum allowed dimension exceeded"), and a negative one was taken
+        if len(self.tau_refs) < 1 or not all(0 <= t <= 1 for t in self.tau_refs):
+            raise ValueError(f"EgomotionConfig.tau_refs must hold one or more times in [0, 1] (normalised window "
+                             f"time: 0 its start, 1 its end), got {self.tau_refs!r}")
+        for name in ("ftol", "rigid_ftol", "search_range_px"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"EgomotionConfig.{name} must be >= 0, got {getattr(self, name)!r}")
+        if self.dither > self.canvas_margin_px:
+            raise ValueError(f"EgomotionConfig.dither must be an amplitude in [0, canvas_margin_px = "
+                             f"{self.canvas_margin_px}] pixels (a sub-pixel dither; wider, the events leave the "
+                             f"canvas), got {self.dither!r}")
+        if not 0 <= self.min_improvement <= 1:
+            raise ValueError(f"EgomotionConfig.min_improvement must be a fraction in [0, 1], got "
+                             f"{self.min_improvement!r}")
+        if self.rigid_starts < 1:
+            raise ValueError(f"EgomotionConfig.rigid_starts must be >= 1 (sweep candidates solved on the first depth "
+                             f"level), got {self.rigid_starts!r}")
+        if len(self.sweep_flows_px) < 1:
+            raise ValueError("EgomotionConfig.sweep_flows_px must hold one or more translational flows (px per "
+                             "window), got ()")
+        if not 0 < self.sweep_scale <= 1:
+            raise ValueError(f"EgomotionConfig.sweep_scale must be in (0, 1] (of full resolution), got "
+                             f"{self.sweep_scale!r}")
 
     def to_attrs(self) -> dict:
         """Flat dict of plain values, for HDF5 attributes."""

@@ -508,6 +508,32 @@ def test_config_bounds_the_search_grids_and_refuses_negative_counts():
                     search_max_events=0, level_max_events=(0, 0))
 
 
+@pytest.mark.parametrize("kw, message", [
+    ({"tau_refs": ()}, r"tau_refs must hold one or more times in \[0, 1\].*got \(\)"),  # (solver: a traceback)
+    ({"tau_refs": (0.0, 1.5)}, r"tau_refs must hold one or more times in \[0, 1\]"),
+    ({"ftol": -1.0}, r"ftol must be >= 0, got -1.0"),  # (every window: "error: ValueError: ... ftol")
+    ({"rigid_ftol": -1e-9}, r"rigid_ftol must be >= 0"),
+    ({"search_range_px": -1.0}, r"search_range_px must be >= 0, got -1.0"),  # (the grid mirrored)
+    ({"dither": 1e9}, r"dither must be an amplitude in \[0, canvas_margin_px = 48\]"),  # (no_motion, loss 0)
+    ({"min_improvement": -1.0}, r"min_improvement must be a fraction in \[0, 1\], got -1.0"),  # (all ok)
+    ({"min_improvement": 2.0}, r"min_improvement must be a fraction in \[0, 1\]"),  # (all no_motion)
+    ({"rigid_starts": 0}, r"rigid_starts must be >= 1"),  # (one start, as 1)
+    ({"rigid_starts": -1}, r"rigid_starts must be >= 1"),
+    ({"sweep_flows_px": ()}, r"sweep_flows_px must hold one or more"),  # (numpy's "zero-size array")
+    ({"sweep_scale": 1e9}, r"sweep_scale must be in \(0, 1\]"),  # ("Maximum allowed dimension exceeded")
+    ({"sweep_scale": -1.0}, r"sweep_scale must be in \(0, 1\]"),
+])
+def test_config_refuses_settings_that_failed_or_changed_meaning_in_the_solve(kw, message):
+    """Each was taken by the config and then failed in the solve (the solver's construction, or every window,
+    naming no setting) or did something else without a word (see the comments); refused when it is made. The
+    bounds themselves are fine, and a solver is made with them."""
+    with pytest.raises(ValueError, match=f"EgomotionConfig.{message}"):
+        EgomotionConfig(**kw)
+    c = EgomotionConfig(tau_refs=(0.0, 0.5, 1.0), ftol=0.0, rigid_ftol=0.0, search_range_px=0.0, dither=48.0,
+                        min_improvement=1.0, rigid_starts=1, sweep_flows_px=(4.0,), sweep_scale=1.0)
+    EgomotionSolver(PinholeCamera(fx=40.0, fy=40.0, cx=20.0, cy=15.0, sensor_size=(30, 40)), c)
+
+
 def test_config_integers_must_fit_64_bits():
     """An integer past int64 in any numeric field (a typo such as 2**70) was taken by EgomotionConfig: numba's
     OverflowError came in the solve, or h5py's when the result file's attributes were written after the whole
