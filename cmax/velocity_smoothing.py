@@ -86,6 +86,8 @@ def smooth_velocities(t_s, velocity, ok, sigma_s: float, *, unit: bool = False) 
     if not (np.isfinite(sigma) and sigma > 0):
         raise ValueError(f"sigma_s must be a positive number of seconds, got {sigma_s}")
     sigma_s = sigma
+    if not isinstance(unit, (bool, np.bool_)):  # (the text "False" renormalised metric velocities to unit length)
+        raise ValueError(f"unit must be True or False, got {unit!r}")
     use = ok & np.all(np.isfinite(v), axis=1) & np.isfinite(t)
     out = v.copy()
     idx = np.flatnonzero(use)
@@ -174,6 +176,8 @@ def smooth_result_velocities(path: str | os.PathLike, sigma_s: float, *, unit: b
     max_loss_increase = _number(max_loss_increase, "max_loss_increase")
     if not (np.isfinite(max_loss_increase) and max_loss_increase >= 0):
         raise ValueError(f"max_loss_increase must be a finite number >= 0, got {max_loss_increase}")
+    if unit is not None and not isinstance(unit, (bool, np.bool_)):
+        raise ValueError(f"unit must be True, False or None (the file's linear_velocity_unit), got {unit!r}")
     keys = ("linear_velocity", "angular_velocity_rad_per_s", RAW_KEY)
     result = read_result(path, load_flow=False, extras=keys)
     raw = result.extras.get(RAW_KEY, result.extras.get("linear_velocity"))

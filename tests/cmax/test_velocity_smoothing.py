@@ -81,6 +81,12 @@ def test_bad_arguments():
             smooth_velocities(t, v, [True, True], bad)
     # 0 / 1 integers and floats are fine, as are integer times
     np.testing.assert_array_equal(smooth_velocities([0, 1], v, [1.0, 0.0], 10.0), v)
+    # unit of "False" (or 0) was truthy or not by Python's rules: the text renormalised metric velocities
+    for bad in ("False", 0, None):
+        with pytest.raises(ValueError, match=f"unit must be True or False, got {bad!r}"):
+            smooth_velocities(t, [[2.0, 0, 0], [2.0, 0, 0]], [True, True], 1.0, unit=bad)
+    np.testing.assert_allclose(smooth_velocities(t, [[2.0, 0, 0], [2.0, 0, 0]], [True, True], 1.0,
+                                                 unit=np.bool_(False)), [[2.0, 0, 0], [2.0, 0, 0]])
 
 
 def _result(path, k=6, unit="m/s", extras=None):
@@ -271,7 +277,8 @@ def test_result_file_settings_are_real_numbers_checked_before_the_file_is_read(t
                                  ({"max_loss_increase": -0.1}, ValueError, "max_loss_increase must be a finite"),
                                  ({"sigma_s": None}, TypeError, "sigma_s must be a real number"),
                                  ({"sigma_s": "0.1"}, TypeError, "sigma_s must be a real number"),
-                                 ({"sigma_s": 0.0}, ValueError, "sigma_s must be a positive number")):
+                                 ({"sigma_s": 0.0}, ValueError, "sigma_s must be a positive number"),
+                                 ({"unit": "False"}, ValueError, r"unit must be True, False or None \(the file's")):
         with pytest.raises(error, match=match):
             smooth_result_velocities(path, **{"sigma_s": 0.1, **kwargs}, refine=refine)
         with pytest.raises(error, match=match):
