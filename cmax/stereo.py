@@ -148,6 +148,41 @@ NO_MOTION_DEPTH = "no_motion_depth"
 DEFAULT_SPEEDS_M_PER_S = np.geomspace(0.01, 30.0, 97)
 
 
+#: bounds of :class:`StereoEgomotionSolver`'s counts, each with its reason (sphere_directions(10**9) allocated
+#: until the process was killed; the others were truncated, 4.5 px to 4, or took True as 1)
+_COUNT_BOUNDS = {
+    "patch_px": (4, 65536, "pixels: at least 4, at most wider than any sensor"),
+    "refine_max_events": (1, 10 ** 12, "events: more than any window holds"),
+    "refine_max_iter": (1, 100000, "L-BFGS-B iterations; the default is 60"),
+    "refine_search_directions": (1, 100000, "directions of the search; the default is 64"),
+    "refine_search_keep": (0, 100000, "starts refined (0: no search); the default is 3"),
+    "refine_search_events": (1, 10 ** 12, "events: more than any window holds"),
+}
+
+
+def _whole(name: str, value) -> int:
+    """``value`` of the count ``name`` (:data:`_COUNT_BOUNDS`) as an int: a ValueError naming it unless a whole
+    number (not a bool, a float or a string: ``int()`` truncated 4.5 to 4 and took True as 1) within its bounds."""
+    low, high, why = _COUNT_BOUNDS[name]
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral) or not low <= value <= high:
+        raise ValueError(f"{name} must be a whole number in [{low}, {high}] ({why}), got {value!r}")
+    return int(value)
+
+
+def _flag(name: str, value) -> bool:
+    """``value`` of the switch ``name``: True or False (``bool()`` took the string "False" as True)."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"{name} must be True or False, got {value!r}")
+    return bool(value)
+
+
+def _real(name: str, value) -> float:
+    """``value`` of the setting ``name`` as a float: a ValueError naming it unless a real number (True was 1)."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
+        raise ValueError(f"{name} must be a real number, got {value!r}")
+    return float(value)
+
+
 def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
     """Angle between two 3-vectors (deg; 180 where either is zero)."""
     den = float(np.linalg.norm(a) * np.linalg.norm(b))
@@ -274,14 +309,15 @@ class StereoEgomotionSolver:
         self.right_source = right_source
         self.config = config
         self.speeds = speeds
-        self.blur_px = float(blur_px)
+        self.blur_px = _real("blur_px", blur_px)
         if not (self.blur_px >= 0 and math.isfinite(self.blur_px)):  # (NaN turned the blur off without a word)
             raise ValueError(f"blur_px must be a finite number >= 0 of pixels, got {blur_px!r}")
+        if self.blur_px > max(left.sensor_size):  # (1e9 asked scipy for a kernel of 8e9 taps: 60 GiB)
+            raise ValueError(f"blur_px must be at most {max(left.sensor_size)} pixels (the image's larger side: a "
+                             f"blur wider than the image leaves nothing to match), got {blur_px!r}")
         # a known rotation (cmax.gyro) holds w fixed in the monocular solve and in the motion refinement
         self.mono = EgomotionSolver(left, config, rotation_source=rotation_source)
-        self.patch_px = int(patch_px)
-        if self.patch_px < 4:
-            raise ValueError(f"patch_px must be >= 4, got {patch_px}")
+        self.patch_px = _whole("patch_px", patch_px)
         self._grid = PatchGrid(left.sensor_size, float(self.patch_px), "bilinear")
         self.refine_factors = np.geomspace(0.4, 2.5, 33)
         self.refine_min_events = 50
@@ -297,6 +333,14 @@ class StereoEgomotionSolver:
                              f"{max_disparity_px!r}")
         radius = _radii(match_radius)  # ValueError naming the radius
         shift = _shift_sizes(match_shift_window)  # ValueError naming shift_window
+        for name, value in (("match_min_ncc", match_min_ncc), ("min_median_ncc", min_median_ncc),
+                            ("min_matched_fraction", min_matched_fraction),
+                            ("refine_max_loss_increase", refine_max_loss_increase),
+                            ("refine_search_separation_deg", refine_search_separation_deg),
+                            ("refine_right_weight", refine_right_weight),
+                            *(() if match_lr_tolerance_px is None else (("match_lr_tolerance_px",
+                                                                         match_lr_tolerance_px),))):
+            _real(name, value)
         if not (-1.0 <= match_min_ncc <= 1.0 and -1.0 <= min_median_ncc <= 1.0 and 0.0 <= min_matched_fraction <= 1.0):
             raise ValueError("match_min_ncc and min_median_ncc must be in [-1, 1], min_matched_fraction in [0, 1]")
         self.depth_method = depth_method
@@ -312,29 +356,31 @@ class StereoEgomotionSolver:
         self.depth_fill = depth_fill
         self.min_matched_fraction = float(min_matched_fraction)
         self.min_median_ncc = float(min_median_ncc)
-        if int(refine_max_events) < 1 or int(refine_max_iter) < 1:
-            raise ValueError("refine_max_events and refine_max_iter must be >= 1")
-        self.refine_motion = bool(refine_motion)
-        self.refine_max_events = int(refine_max_events)
-        self.refine_max_iter = int(refine_max_iter)
+        self.refine_motion = _flag("refine_motion", refine_motion)
+        self.refine_max_events = _whole("refine_max_events", refine_max_events)
+        self.refine_max_iter = _whole("refine_max_iter", refine_max_iter)
         if not refine_max_loss_increase >= 0:
             raise ValueError(f"refine_max_loss_increase must be >= 0, got {refine_max_loss_increase}")
         self.refine_max_loss_increase = float(refine_max_loss_increase)
         flow_px = np.asarray(refine_search_flow_px, dtype=np.float64).ravel()
-        if int(refine_search_keep) < 0 or (int(refine_search_keep) > 0 and (
-                int(refine_search_directions) < 1 or int(refine_search_events) < 1 or flow_px.size < 1
-                or not np.all(flow_px > 0) or not 0 <= refine_search_separation_deg < 180)):
+        keep = _whole("refine_search_keep", refine_search_keep)
+        if keep > 0:  # (the search's counts: whole numbers, each within its bound, as the others)
+            refine_search_directions = _whole("refine_search_directions", refine_search_directions)
+            refine_search_events = _whole("refine_search_events", refine_search_events)
+        if keep > 0 and (flow_px.size < 1 or not np.all(flow_px > 0) or not np.all(np.isfinite(flow_px))
+                         or not 0 <= refine_search_separation_deg < 180):
             raise ValueError("the direction search needs refine_search_keep >= 0 (0: off) and, when on, "
-                             "refine_search_directions >= 1, refine_search_events >= 1, positive "
+                             "refine_search_directions >= 1, refine_search_events >= 1, finite positive "
                              "refine_search_flow_px and refine_search_separation_deg in [0, 180)")
-        self.refine_search_keep = int(refine_search_keep)
+        self.refine_search_keep = keep
         self.refine_search_events = int(refine_search_events)
         self.refine_search_flow_px = tuple(float(f) for f in flow_px)
         self.refine_search_separation_deg = float(refine_search_separation_deg)
-        if not refine_right_weight >= 0:
-            raise ValueError(f"refine_right_weight must be >= 0 (0: the left window only), got {refine_right_weight}")
+        if not (refine_right_weight >= 0 and math.isfinite(refine_right_weight)):  # (inf: an inf loss)
+            raise ValueError(f"refine_right_weight must be a finite number >= 0 (0: the left window only), got "
+                             f"{refine_right_weight}")
         self.refine_right_weight = float(refine_right_weight)
-        self.static_depth = bool(static_depth)
+        self.static_depth = _flag("static_depth", static_depth)
         if refine_depth_sampling not in DEPTH_SAMPLINGS:
             raise ValueError(f"unknown refine_depth_sampling {refine_depth_sampling!r}; use one of {DEPTH_SAMPLINGS}")
         self.refine_depth_sampling = refine_depth_sampling

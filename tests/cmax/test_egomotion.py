@@ -286,6 +286,38 @@ def test_stereo_makes_speed_and_depth_metric(method):
         StereoEgomotionSolver(CAM, right_cam, right, refine_max_loss_increase=-0.1)
 
 
+@pytest.mark.parametrize("kw, message", [
+    ({"patch_px": 4.5}, r"patch_px must be a whole number in \[4, 65536\].*got 4.5"),  # (int() made it 4)
+    ({"refine_max_events": 2.5}, r"refine_max_events must be a whole number in \[1, "),  # (2)
+    ({"refine_max_iter": True}, r"refine_max_iter must be a whole number in \[1, 100000\]"),  # (1 iteration)
+    ({"refine_max_iter": 10 ** 9}, r"refine_max_iter must be a whole number in \[1, 100000\]"),
+    ({"refine_search_keep": 2.5}, r"refine_search_keep must be a whole number in \[0, 100000\]"),
+    ({"refine_search_directions": 10 ** 9}, r"refine_search_directions must be a whole number in \[1, 100000\]"),
+    ({"refine_search_events": 7500.5}, r"refine_search_events must be a whole number"),
+    ({"refine_motion": "False"}, r"refine_motion must be True or False, got 'False'"),  # (bool(): True)
+    ({"static_depth": 0}, r"static_depth must be True or False, got 0"),
+    ({"blur_px": 1e9}, r"blur_px must be at most 240 pixels \(the image's larger side"),  # (60 GiB kernel)
+    ({"blur_px": True}, r"blur_px must be a real number, got True"),  # (taken as 1 px)
+    ({"match_min_ncc": True}, r"match_min_ncc must be a real number, got True"),
+    ({"refine_right_weight": np.inf}, r"refine_right_weight must be a finite number >= 0"),  # (an inf loss)
+])
+def test_stereo_solver_refuses_settings_it_truncated_or_took_as_others(kw, message):
+    """Accepted before: int() truncated a fractional count (4.5 px patches as 4) and took True as 1, bool() took
+    the string "False" as True, 10**9 search directions allocated until the process was killed, a 1e9 px blur asked
+    scipy for a 60 GiB kernel, and an inf right-window weight made the refinement's loss inf. Refused when the
+    solver is made, naming the setting and its range; the bounds and numpy's integers are fine."""
+    right_cam = PinholeCamera(CAM.fx, CAM.fy, CAM.cx, CAM.cy, SHAPE, baseline_m=1.0)
+    with pytest.raises(ValueError, match=message):
+        StereoEgomotionSolver(CAM, right_cam, None, **kw)
+    ok = StereoEgomotionSolver(CAM, right_cam, None, patch_px=np.int64(4), refine_max_iter=100000,
+                               refine_search_directions=np.int64(7), refine_motion=np.bool_(False), blur_px=240.0,
+                               static_depth=False)
+    assert ok.patch_px == 4 and ok.settings()["refine_search_directions"] == 7 and ok.refine_motion is False
+    # the search off: its counts are not read (as before)
+    off = StereoEgomotionSolver(CAM, right_cam, None, refine_search_keep=0, refine_search_directions=0)
+    assert off.settings()["refine_search_directions"] == 0
+
+
 def test_stereo_direction_search_escapes_a_wrong_start():
     """The motion refinement with the depth known, from a start pointing backwards: on its own it stops in
     a minimum 22.7 deg off (measured 2026-12-13); with the direction search (the solver's default) it
