@@ -156,6 +156,16 @@ def test_config_checks(seq, tmp_path):
     assert EgoDepthConfig.from_dict(c.to_dict()) == c
 
 
+def test_stereo_tau_ref_is_a_time_of_the_window():
+    """stereo_tau_ref, the time the stereo term's count images are warped to, was taken outside the window: 1e9
+    warped every event off the images (a stereo term of empty images, without a word), -1 extrapolated the flow
+    back a whole window. The window's ends are fine."""
+    for bad in (-1.0, 1.5, 1e9):
+        with pytest.raises(ValueError, match=rf"EgoDepthConfig.stereo_tau_ref = {bad!r}: must be in \[0, 1\]"):
+            EgoDepthConfig(stereo_tau_ref=bad)
+    assert [EgoDepthConfig(stereo_tau_ref=t).stereo_tau_ref for t in (0.0, 1)] == [0.0, 1]
+
+
 def test_inherited_fields_are_named_as_the_egodepth_config(tmp_path):
     """The fields EgoDepthConfig inherits from TrainConfig were named TrainConfig.x, in an egodepth config."""
     path = tmp_path / "ego.toml"
