@@ -98,6 +98,9 @@ SCENES = {
 #: image holds not one of them; it also sees too little to fire events (at ``camera_scale`` 0.001 the camera
 #: was 2 x 2 and wrote a sequence of no events)
 MIN_CAMERA_SIDE_PX = 16
+#: The largest ``camera_scale`` (``cmax simulate --camera-scale``'s bound): a 1384 x 1040 camera. Past it the
+#: rendering's arrays grow with its square (a scale of 1000 asked numpy for 670 GiB, naming no setting).
+MAX_CAMERA_SCALE = 4.0
 
 
 def camera_scale_error(scale: float) -> str | None:
@@ -229,6 +232,19 @@ class SimConfig:
         small = camera_scale_error(self.camera_scale)
         if small:
             raise ValueError(f"SimConfig.camera_scale {small}")
+        if self.camera_scale > MAX_CAMERA_SCALE:
+            raise ValueError(f"SimConfig.camera_scale must be at most {MAX_CAMERA_SCALE:g} (a {MVSEC_WIDTH * 4} x "
+                             f"{MVSEC_HEIGHT * 4} camera; the rendering's arrays grow with its square), got "
+                             f"{self.camera_scale!r}")
+        # (a bool was taken as the number 1 or 0, and any value as a switch: the text "no" wrote right frames)
+        for name in ("motion_percentile", "t_start_s", "max_log_per_step"):
+            v = getattr(self, name)
+            if v is not None and (isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer,
+                                                                                      np.floating))):
+                raise ValueError(f"SimConfig.{name} must be a number, got {v!r}")
+        for name in ("right_frames", "flow_frame0_quirk", "progress"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise ValueError(f"SimConfig.{name} must be True or False, got {getattr(self, name)!r}")
         for name in nonneg:
             v = getattr(self, name)
             if isinstance(v, bool) or not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):

@@ -698,10 +698,22 @@ def test_simconfig_takes_numpy_numbers_as_the_numbers_they_are():
     ("camera_scale", True, r"SimConfig.camera_scale must be a finite number > 0, got True"),
     ("noise_rate_hz", False, r"SimConfig.noise_rate_hz must be a finite number >= 0, got False"),
     ("lens", ["mvsec"], r"SimConfig.lens must be one of \['mvsec', 'pinhole'\], got \['mvsec'\]"),
+    ("motion_percentile", True, r"SimConfig.motion_percentile must be a number, got True"),  # (the 1st percentile)
+    ("t_start_s", True, r"SimConfig.t_start_s must be a number, got True"),  # (t = 0 at 1 s)
+    ("max_log_per_step", True, r"SimConfig.max_log_per_step must be a number, got True"),
+    ("right_frames", "no", r"SimConfig.right_frames must be True or False, got 'no'"),  # (wrote right frames)
+    ("flow_frame0_quirk", 1, r"SimConfig.flow_frame0_quirk must be True or False, got 1"),
+    ("progress", "False", r"SimConfig.progress must be True or False, got 'False'"),
+    ("camera_scale", 1e3, r"SimConfig.camera_scale must be at most 4 \(a 1384 x 1040 camera"),  # (670 GiB)
 ])
 def test_simconfig_names_a_value_of_the_wrong_kind(field, value, message):
     """``int()`` made 2.5 render steps 2 and 1.9 lamps 1 without a word, a bool passed as a number (True: a
-    scale of 1) and a list as the lens stopped on a TypeError (unhashable) that named no field."""
+    scale of 1, a 1st motion percentile, t = 0 at 1 s) and a list as the lens stopped on a TypeError (unhashable)
+    that named no field; a switch took any value (the text "no" wrote right frames), and a camera_scale of 1000
+    asked numpy for 670 GiB when the scene was rendered, naming no setting (cmax simulate's bound, 4, is
+    SimConfig's own now)."""
     with pytest.raises(ValueError, match=message):
         SimConfig(**{field: value})
     assert SimConfig(max_steps_per_chunk=np.int64(8), num_lamps=2).num_lamps == 2
+    ok = SimConfig(camera_scale=4.0, motion_percentile=np.float64(90.0), right_frames=np.bool_(False), progress=False)
+    assert ok.camera_scale == 4.0 and not ok.right_frames
