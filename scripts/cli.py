@@ -790,6 +790,13 @@ def _check_solve_args(args) -> None:
         raise CliError(f"--patch-size must be >= 1, got {args.patch_size}")
     if args.min_window_events < 0:
         raise CliError(f"--min-window-events must be >= 0, got {args.min_window_events}")
+    # (past int64 each was taken, and the whole run failed at its end: h5py's TypeError writing the attribute)
+    from cmax._config import INT64_BOUND
+
+    for option, value in (("--window-events", args.window_events), ("--min-window-events", args.min_window_events),
+                          ("--frame-step", args.frame_step)):
+        if value is not None and value > INT64_BOUND[0]:
+            raise CliError(f"{option} must be at most {INT64_BOUND[0]} ({INT64_BOUND[1]}), got {value}")
     if args.frame_step is not None and args.frame_step < 1:
         raise CliError(f"--frame-step must be >= 1, got {args.frame_step}")
     if args.sensor_size is not None and min(args.sensor_size) < 1:

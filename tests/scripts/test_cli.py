@@ -594,6 +594,12 @@ def _float32_npz(tmp_path):
         (lambda p: _npz(p), ["--window-ms", "-5"], "--window-ms must be a positive number"),
         (lambda p: _npz(p), ["--window-ms", "nan"], "--window-ms must be a positive number"),
         (lambda p: _npz(p), ["--window-events", "0"], "--window-events must be >= 1"),
+        # (past int64 taken: the whole run, then h5py's TypeError writing the result file's attribute)
+        (lambda p: _npz(p), ["--window-events", str(2 ** 63)], "--window-events must be at most 9223372036854775807 "
+                                                               "(the largest integer a result file's attribute holds)"),
+        (lambda p: _npz(p), ["--min-window-events", str(10 ** 21)], "--min-window-events must be at most "
+                                                                    "9223372036854775807"),
+        (lambda p: _mvsec(p)[0], ["--frame-step", str(2 ** 64)], "--frame-step must be at most 9223372036854775807"),
         (lambda p: _mvsec(p)[0], ["--window-events", "1"], "--window-events on an MVSEC file must be >= 2"),
         (lambda p: _npz(p), ["--jobs", "0"], "--jobs must be >= 1"),
         (lambda p: _npz(p), ["--dt", "4"], "--dt applies to MVSEC"),
