@@ -364,11 +364,18 @@ def _check_warm_chain(args, chain: int, given: str) -> None:
 
 
 def _check_patch_size(args, config, sensor_size) -> None:
-    """The patch size against the sensor, of ``--patch-size`` and of ``--set patch_size=...`` alike."""
+    """The patch size against the sensor, of ``--patch-size`` and of ``--set patch_size=...`` alike; for the
+    egomotion methods' flow start, ``--set init_patch_size=...`` (its patch-flow solve's patches)."""
     h, w = sensor_size
-    if config.patch_size > max(h, w):
+    if args.method == "patch" and config.patch_size > max(h, w):
         given = _given_as(args, "patch_size", f"--patch-size {config.patch_size}")
         raise CliError(f"{given} is larger than the {h} x {w} sensor")
+    # (taken before: one patch, fewer than the rigid fit's 6, so every window fell back to the sweep unsaid)
+    if (args.method in ("egomotion", "stereo-egomotion") and config.rigid_init == "flow"
+            and config.init_patch_size > max(h, w)):
+        given = _given_as(args, "init_patch_size", f"init_patch_size {config.init_patch_size}")
+        raise CliError(f"{given} is larger than the {h} x {w} sensor (the flow start's patches: with one patch "
+                       "every window would fall back to the sweep; --rigid-init sweep starts there)")
 
 
 def _solver_config(args):
@@ -1079,8 +1086,7 @@ def _run_solve(args) -> int:
     if len(windows) == 0:
         raise CliError(f"{args.events}: no window to solve ({source.num_events} events"
                        + (f", fewer than --window-events {args.window_events})" if args.window_events else ")"))
-    if args.method == "patch":
-        _check_patch_size(args, config, source.sensor_size)
+    _check_patch_size(args, config, source.sensor_size)
     if int(args.min_window_events) > source.num_events:
         print(f"cmax: note: --min-window-events {args.min_window_events} is more than the input's "
               f"{source.num_events} events: every window is solved on all of them", file=sys.stderr)

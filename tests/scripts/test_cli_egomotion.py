@@ -1175,3 +1175,20 @@ def test_gyro_from_an_imu_text_file(sim, tmp_path, capsys):
     rc, _, err = cli(capsys, "solve", sim["data"], "--out", tmp_path / "x.h5", "--calib", sim["calib_dir"],
                      "--no-progress", "--method", "egomotion", "--gyro", "--imu", bad)
     assert rc == 2 and f"--imu: {bad}: line 1: expected one IMU sample 't ax ay az gx gy gz' (7 values), got 3" in err
+
+
+def test_a_flow_start_patch_larger_than_the_sensor_is_refused(sim, tmp_path, capsys):
+    """--set init_patch_size=1000 on the 130 x 173 sensor was taken: one patch, fewer than the rigid fit's six, so
+    every window fell back to the sweep without a word (as --set patch_size=1000 of --method patch is refused).
+    With the sweep start it is not read, and the sensor's own size is fine."""
+    out = tmp_path / "r.h5"
+    rc, _, err = cli(capsys, "solve", sim["data"], "--out", out, "--method", "egomotion", "--calib", sim["camchain"],
+                     "--no-progress", "--set", "init_patch_size=1000")
+    assert rc == 2 and err.strip() == ("cmax: error: --set 'init_patch_size=1000' is larger than the 130 x 173 sensor "
+                                       "(the flow start's patches: with one patch every window would fall back to "
+                                       "the sweep; --rigid-init sweep starts there)"), err
+    assert not out.exists()
+    for extra in (["--rigid-init", "sweep", "--set", "init_patch_size=1000"], ["--set", "init_patch_size=173"]):
+        rc, _, err = cli(capsys, "solve", sim["data"], "--out", out, "--method", "egomotion", "--calib",
+                         sim["camchain"], "--no-progress", "--frame-step", 8, "--overwrite", *extra)
+        assert rc == 0, err
