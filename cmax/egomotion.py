@@ -694,9 +694,12 @@ class EgomotionSolver(RotationSolver):
     def _flow_solver(self) -> PatchFlowSolver:
         if self._patch_flow is None:
             c = self.config
+            # (its search within the margin, which bounds the flow: a margin under the default 24 px search range
+            # failed PatchFlowConfig's check at every window, "search_range_px must not exceed canvas_margin_px")
             self._patch_flow = PatchFlowSolver(self.shape, PatchFlowConfig(
                 patch_size=c.init_patch_size, eps=c.eps, canvas_margin_px=c.canvas_margin_px, tau_refs=c.tau_refs,
-                dither_seed=c.dither_seed))
+                dither_seed=c.dither_seed,
+                search_range_px=min(PatchFlowConfig.search_range_px, float(c.canvas_margin_px))))
         return self._patch_flow
 
     def _flow_start(self, events: Events, t0_s: float, t1_s: float, win: _Window, counter, known=None):

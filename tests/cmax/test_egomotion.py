@@ -421,6 +421,17 @@ def test_sensor_too_small_for_the_rotation_solve():
     RotationSolver(PinholeCamera(50.0, 50.0, 0.5, 0.5, (1, 1)))
 
 
+def test_a_canvas_margin_under_the_flow_starts_search_range_is_solved():
+    """EgomotionConfig(canvas_margin_px=10) was taken, and the flow start failed at every window: its patch-flow
+    solve kept PatchFlowConfig's default 24 px search range, past the margin ("search_range_px must not exceed
+    canvas_margin_px"). Its search is held within the margin (the flow's bound) now."""
+    win = make_window("translation", SHAPE, flow=(3.0, -2.0), seed=1, max_events=8000)
+    solver = EgomotionSolver(CAM, EgomotionConfig(canvas_margin_px=10, search_range_px=5.0, rigid_starts=1))
+    r = solver.solve(win.events, win.t0_s, win.t1_s)
+    assert r.status == "ok" and solver._flow_solver().config.search_range_px == 10.0
+    assert EgomotionSolver(CAM)._flow_solver().config.search_range_px == PatchFlowConfig().search_range_px  # (24)
+
+
 def test_bad_input():
     win = make_window("rotation", SHAPE, omega=0.05, seed=0, max_events=500)
     wrong = PinholeCamera(200.0, 200.0, 170.0, 130.0, (260, 346))
