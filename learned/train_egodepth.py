@@ -211,6 +211,9 @@ class EgoDepthConfig(TrainConfig):
             bad("pose_teacher_weight", "> 0 needs teacher_steps >= 1 (the steps over which its weight falls to 0)")
         if not 0 < self.init_disparity_fraction < 1:
             bad("init_disparity_fraction", "must be in (0, 1)")
+        if self.dither_px > min(self.crop):  # (1e9 moved every event off the crop: losses of no event, unsaid)
+            bad("dither_px", f"must be at most the crop's smaller side, {min(self.crop)} px (a sub-pixel dither; the "
+                             "default is 1)")
         if not 0 <= self.stereo_tau_ref <= 1:  # (1e9 warped every event off the count images: no stereo term)
             bad("stereo_tau_ref", "must be in [0, 1] (normalised window time: 0 its start, 1 its end; the paper: 0.5)")
         w = self.census_window

@@ -166,6 +166,16 @@ def test_stereo_tau_ref_is_a_time_of_the_window():
     assert [EgoDepthConfig(stereo_tau_ref=t).stereo_tau_ref for t in (0.0, 1)] == [0.0, 1]
 
 
+def test_dither_px_is_bounded_by_the_crop():
+    """dither_px = 1e9 was taken: every event was moved off the crop, and the temporal and stereo terms were of no
+    event, trained on without a word. At most the crop's smaller side (a sub-pixel dither is meant)."""
+    for bad, crop in ((1e9, (256, 256)), (64.5, (64, 96))):
+        with pytest.raises(ValueError, match=rf"EgoDepthConfig.dither_px = {bad!r}: must be at most the crop's "
+                                             rf"smaller side, {min(crop)} px"):
+            EgoDepthConfig(dither_px=bad, crop=crop)
+    assert EgoDepthConfig(dither_px=64, crop=(64, 96)).dither_px == 64
+
+
 def test_inherited_fields_are_named_as_the_egodepth_config(tmp_path):
     """The fields EgoDepthConfig inherits from TrainConfig were named TrainConfig.x, in an egodepth config."""
     path = tmp_path / "ego.toml"
