@@ -34,12 +34,17 @@ from ._text import read_timed_rows
 from .events import _number
 from .se3 import ROTATION_TOL, rotation_defects
 
-__all__ = ["GyroError", "GyroRotation", "MAX_GAP_S", "NO_GYRO", "estimate_bias", "read_imu_txt", "still_start"]
+__all__ = ["GyroError", "GyroRotation", "MAX_BIAS_RAD_PER_S", "MAX_GAP_S", "NO_GYRO", "estimate_bias", "read_imu_txt",
+           "still_start"]
 
 #: Status of a window the gyroscope's samples do not cover.
 NO_GYRO = "no_gyro"
 #: The longest gap between two gyro samples a window may meet (s; ``GyroRotation(max_gap_s=...)``).
 MAX_GAP_S = 0.05
+#: The largest gyro bias a :class:`GyroRotation` takes, rad/s on each axis (``eval.simulator``'s bound): MEMS
+#: gyros' biases are a few deg/s, and one of 10 rad/s (570 deg/s) is no gyroscope's. A typo past it (1e300) was
+#: taken: the known rotation's flow put every event off the canvas, and the window was "ok" at a loss of 0.
+MAX_BIAS_RAD_PER_S = 10.0
 
 
 class GyroError(ValueError):
@@ -92,6 +97,9 @@ class GyroRotation:
         b = np.zeros(3) if bias is None else np.asarray(bias, dtype=np.float64)
         if b.shape != (3,) or not np.all(np.isfinite(b)):
             raise GyroError(f"bias: expected three finite rad/s values, got {bias!r}")
+        if np.max(np.abs(b)) > MAX_BIAS_RAD_PER_S:
+            raise GyroError(f"bias: expected at most {MAX_BIAS_RAD_PER_S:g} rad/s on each axis (MEMS gyros' biases "
+                            f"are a few deg/s), got {b.tolist()}")
         shift = _number(time_shift_s, "time_shift_s")  # (float() read the string "0.1", True as 1 s)
         if not np.isfinite(shift):
             raise GyroError(f"time_shift_s must be finite, got {time_shift_s!r}")

@@ -153,6 +153,12 @@ def test_bad_samples_and_settings():
         GyroRotation(ok, ts, rotation=np.eye(3) + [[0.0, 1e-4, 0.0], [0.0] * 3, [0.0] * 3])
     with pytest.raises(GyroError, match="bias: expected three finite"):
         GyroRotation(ok, ts, bias=[0.0, 1.0])
+    # a bias of 1e300 rad/s (a typo of --gyro-bias) was taken: the known rotation's flow put every event off the
+    # canvas and the window was "ok" at a loss of 0; 10 rad/s (570 deg/s) is no MEMS gyro's bias
+    for bad in ([1e300, 0.0, 0.0], [0.0, -10.5, 0.0]):
+        with pytest.raises(GyroError, match=r"bias: expected at most 10 rad/s on each axis \(MEMS gyros' biases"):
+            GyroRotation(ok, ts, bias=bad)
+    np.testing.assert_array_equal(GyroRotation(ok, ts, bias=[10.0, -10.0, 0.5]).bias, [10.0, -10.0, 0.5])
     with pytest.raises(GyroError, match="time_shift_s must be finite"):
         GyroRotation(ok, ts, time_shift_s=float("nan"))
     with pytest.raises(GyroError, match="before its start"):
