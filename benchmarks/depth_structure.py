@@ -17,9 +17,10 @@ events and whose GT depth is below ``--cutoff`` (the pixels ``cmax evaluate`` sc
 - ``oracle scale``: the error after scaling each window's prediction by its best single factor (the
   median of GT / predicted). This measures the structure apart from the metric scale.
 
-The depth is read from ``depth_m`` (the egodepth network) or ``inverse_depth`` (1/m, the stereo solver);
-each window is compared with the GT depth frame nearest its start, as in ``cmax evaluate``. An
-accuracy tool, not a speed benchmark: nothing is timed.
+The depth is read from ``depth_m`` (metres, the egodepth network; a file whose ``depth_unit`` attribute says
+another unit is refused, as ``cmax evaluate`` refuses it) or ``inverse_depth`` (1/m, the stereo solver); each
+window is compared with the GT depth frame nearest its start, as in ``cmax evaluate``. An accuracy tool, not a
+speed benchmark: nothing is timed.
 """
 
 from __future__ import annotations
@@ -53,6 +54,11 @@ def depth_structure(data_path, gt_path, result_path, cutoff_m: float = 10.0) -> 
         raise ValueError(f"{result_path}: neither 'depth_m' nor 'inverse_depth' (not a metric depth result)")
     if key == "inverse_depth" and not inverse_depth_is_metric(r.attrs):
         raise ValueError(f"{result_path}: its inverse_depth is {r.attrs['inverse_depth_unit']!r}, not metric")
+    depth_unit = r.attrs.get("depth_unit")
+    if key == "depth_m" and depth_unit is not None and depth_unit != "m":
+        # (as cmax evaluate refuses it: a depth in mm was scored as metres, 1000 times off, without a word)
+        raise ValueError(f"{result_path}: attribute depth_unit is {depth_unit!r}, but depth_m is depth in metres "
+                         "(the README's result file): store it in metres, depth_unit \"m\"")
     gt = MvsecGT(gt_path)
     dts = gt.depth_ts
     corr, err, const, scaled = [], [], [], []

@@ -22,12 +22,13 @@ def seq(tmp_path_factory):
     return small_stereo_sequence(tmp_path_factory.mktemp("sim"))
 
 
-def _depth_result(seq, path, fn):
-    """A result on the frame windows whose depth_m is ``fn(GT depth frame nearest the window's start)``."""
+def _depth_result(seq, path, fn, attrs=None):
+    """A result on the frame windows whose depth_m is ``fn(GT depth frame nearest the window's start)``
+    (file attributes ``attrs``, default ``{"method": "test"}``)."""
     with MvsecData(seq["data"], "left") as d:
         windows, size = d.frame_windows(1), d.sensor_size
     gt = MvsecGT(seq["gt"])
-    with ResultWriter(path, len(windows), size, {"method": "test"}, {"depth_m": (size, np.float32)}) as w:
+    with ResultWriter(path, len(windows), size, attrs or {"method": "test"}, {"depth_m": (size, np.float32)}) as w:
         for k, (t0, t1, e0, e1) in enumerate(windows):
             g = gt.depth(int(np.argmin(np.abs(gt.depth_ts - t0))))
             depth = np.nan_to_num(fn(g), nan=1e3, posinf=1e3).astype(np.float32)
@@ -58,3 +59,17 @@ def test_exact_doubled_and_constant_depths(seq, tmp_path, capsys):
     write_result(nodepth, r)
     assert main([str(seq["data"]), str(seq["gt"]), str(nodepth)]) == 2
     assert "neither 'depth_m' nor 'inverse_depth'" in capsys.readouterr().err
+
+
+def test_a_depth_m_of_another_stated_unit_is_refused(seq, tmp_path, capsys):
+    """``depth_m`` is metres whatever the file's ``depth_unit`` says (as ``cmax evaluate`` holds it): a depth in
+    millimetres that said so was scored as metres, 1000 times off, without a word. It is refused, naming the file and
+    the attribute; ``depth_unit`` "m" is scored as before."""
+    mm = _depth_result(seq, tmp_path / "mm.h5", lambda g: 1e3 * g, attrs={"method": "test", "depth_unit": "mm"})
+    with pytest.raises(ValueError, match=r"mm\.h5: attribute depth_unit is 'mm', but depth_m is depth in metres"):
+        depth_structure(seq["data"], seq["gt"], mm)
+    capsys.readouterr()
+    assert main([str(seq["data"]), str(seq["gt"]), str(mm)]) == 2
+    assert "attribute depth_unit is 'mm'" in capsys.readouterr().err
+    metres = _depth_result(seq, tmp_path / "m.h5", lambda g: g, attrs={"method": "test", "depth_unit": "m"})
+    assert depth_structure(seq["data"], seq["gt"], metres)["error"] == pytest.approx(0.0, abs=1e-5)
