@@ -53,7 +53,13 @@ def depth_structure(data_path, gt_path, result_path, cutoff_m: float = 10.0) -> 
     if key is None:
         raise ValueError(f"{result_path}: neither 'depth_m' nor 'inverse_depth' (not a metric depth result)")
     if key == "inverse_depth" and not inverse_depth_is_metric(r.attrs):
-        raise ValueError(f"{result_path}: its inverse_depth is {r.attrs['inverse_depth_unit']!r}, not metric")
+        if "inverse_depth_unit" in r.attrs:
+            raise ValueError(f"{result_path}: its inverse_depth is {r.attrs['inverse_depth_unit']!r}, not metric")
+        # (a file without the unit attribute, read as relative by its method or linear_velocity_unit: this was a
+        # KeyError on the missing attribute, a traceback)
+        raise ValueError(f"{result_path}: its inverse_depth is not metric: the file has no inverse_depth_unit "
+                         f"attribute, and its method {r.attrs.get('method')!r} / linear_velocity_unit "
+                         f"{r.attrs.get('linear_velocity_unit')!r} say a monocular, relative depth")
     depth_unit = r.attrs.get("depth_unit")
     if key == "depth_m" and depth_unit is not None and depth_unit != "m":
         # (as cmax evaluate refuses it: a depth in mm was scored as metres, 1000 times off, without a word)

@@ -73,3 +73,22 @@ def test_a_depth_m_of_another_stated_unit_is_refused(seq, tmp_path, capsys):
     assert "attribute depth_unit is 'mm'" in capsys.readouterr().err
     metres = _depth_result(seq, tmp_path / "m.h5", lambda g: g, attrs={"method": "test", "depth_unit": "m"})
     assert depth_structure(seq["data"], seq["gt"], metres)["error"] == pytest.approx(0.0, abs=1e-5)
+
+
+def test_a_relative_inverse_depth_without_a_unit_attribute_is_refused_in_one_line(seq, tmp_path, capsys):
+    """A monocular ``egomotion`` result written without ``inverse_depth_unit`` (by hand, or before the attribute) is
+    read as relative depth; the refusal looked the missing attribute up for its message: a KeyError, a traceback."""
+    with MvsecData(seq["data"], "left") as d:
+        windows, size = d.frame_windows(1)[:2], d.sensor_size
+    path = tmp_path / "mono.h5"
+    with ResultWriter(path, len(windows), size, {"method": "egomotion"}, {"inverse_depth": (size, np.float32)}) as w:
+        for k, (t0, t1, e0, e1) in enumerate(windows):
+            w.write(k, WindowRecord(t0, t1, np.zeros((2, *size), np.float32), np.nan, np.nan, 0.0, 0, e1 - e0, "ok",
+                                    e0, e1, {"inverse_depth": np.full(size, 0.2, np.float32)}))
+    assert "inverse_depth_unit" not in read_result(path, load_flow=False).attrs
+    with pytest.raises(ValueError, match=r"mono\.h5: its inverse_depth is not metric: the file has no "
+                                         r"inverse_depth_unit attribute, and its method 'egomotion'"):
+        depth_structure(seq["data"], seq["gt"], path)
+    capsys.readouterr()
+    assert main([str(seq["data"]), str(seq["gt"]), str(path)]) == 2
+    assert "no inverse_depth_unit attribute" in capsys.readouterr().err
