@@ -50,15 +50,15 @@ def main(argv=None) -> int:
     ap.add_argument("--max-points", type=int, default=4000)
     args = ap.parse_args(argv)
 
-    try:
+    try:  # the readers' errors name the file and key: one line, not a traceback
         camchain = find_camchain(args.calib)
-    except ValueError as exc:
-        raise SystemExit(str(exc)) from exc
-    cam = PinholeCamera.from_calibration(read_camchain(camchain).left)
-    data = MvsecData(args.data, "left").open()
-    gt = MvsecGT(args.gt)
-    pts, poses = gt.pose_ts, gt.poses()
-    pred = read_result(args.pred) if args.pred else None
+        cam = PinholeCamera.from_calibration(read_camchain(camchain).left)
+        data = MvsecData(args.data, "left").open()
+        gt = MvsecGT(args.gt)
+        pts, poses = gt.pose_ts, gt.poses()
+        pred = read_result(args.pred) if args.pred else None
+    except (OSError, ValueError) as exc:
+        raise SystemExit(f"egomotion_fit_floor: {exc}") from exc
     if pred is not None:
         windows = [(float(pred.t0_s[k]), float(pred.t1_s[k]), int(pred.event_i0[k]), int(pred.event_i1[k]), k)
                    for k in range(len(pred.t0_s)) if pred.status[k] == "ok"]

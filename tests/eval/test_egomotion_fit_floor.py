@@ -47,3 +47,12 @@ def test_fit_floor_with_a_result_of_several_windows(seq, tmp_path, capsys):
     assert n >= 3 and int(rows["result flow"][0]) == n and int(rows["result velocity"][0]) == n
     # straight ahead is the drive's direction: the velocity row is within a few degrees
     assert float(rows["result velocity"][1]) < 5.0
+
+
+def test_an_input_that_cannot_be_read_is_one_line_naming_it(seq, tmp_path):
+    """A missing --pred, or a GT file given as the data, was a traceback (the readers' ResultFileError /
+    MvsecFormatError); it is one line naming the file, as pose_loss_floor.py and depth_structure.py say it."""
+    with pytest.raises(SystemExit, match=r"^egomotion_fit_floor: .*nothere\.h5: no such file"):
+        main([str(seq["data"]), str(seq["gt"]), str(seq["calib_dir"]), "--pred", str(tmp_path / "nothere.h5")])
+    with pytest.raises(SystemExit, match=r"^egomotion_fit_floor: .*_gt\.hdf5: davis/left/events: missing key"):
+        main([str(seq["gt"]), str(seq["gt"]), str(seq["calib_dir"])])
