@@ -51,9 +51,12 @@ def main(argv=None) -> int:
     tol = args.tolerance_ms * 1e-3
     for path in args.data:
         cams = {}
-        for name in ("left", "right"):
-            with MvsecData(path, name) as d:
-                cams[name] = d.events_array(0, d.num_events)
+        try:  # the reader's errors name the file and key: one line, not a traceback
+            for name in ("left", "right"):
+                with MvsecData(path, name) as d:
+                    cams[name] = d.events_array(0, d.num_events)
+        except (OSError, ValueError) as exc:
+            raise SystemExit(f"stereo_sync: {exc}") from exc
         cells = []
         for shift in args.shifts_ms:
             right = cams["right"].copy()
