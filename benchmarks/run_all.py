@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 from cmax.atomic import write_text_atomic
+from scripts.cli import CliError, _out_file
 
 __all__ = ["BENCHMARKS", "main"]
 
@@ -24,16 +25,20 @@ BENCHMARKS = {"volume": "bench_volume.py", "loss": "bench_loss.py", "solver": "b
               "torch_loss": "bench_torch_loss.py", "egomotion": "bench_egomotion.py", "network": "bench_network.py"}
 
 
-def main() -> int:
+def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="pass --quick to every benchmark (a smoke run)")
     ap.add_argument("--only", default=",".join(BENCHMARKS), help="comma-separated subset: " + ", ".join(BENCHMARKS))
     ap.add_argument("--out", default=None, help="also write the combined output to this file")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     names = [s.strip() for s in args.only.split(",") if s.strip()]
     unknown = [s for s in names if s not in BENCHMARKS]
     if unknown or not names:
         ap.error(f"unknown benchmark(s) {unknown}; choose from {', '.join(BENCHMARKS)}")
+    try:  # (cmax's rule for an output file: said before minutes of benchmarks, not as a traceback after them)
+        _out_file(args.out, "--out", example="bench.md")
+    except CliError as exc:
+        ap.error(str(exc))
     chunks = []
     failed = []
     for name in names:
