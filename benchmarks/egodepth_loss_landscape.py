@@ -36,7 +36,7 @@ import torch
 from torch.nn import functional as F
 
 from eval.metrics import pose_at, relative_pose
-from eval.mvsec_gt import MvsecGT
+from eval.mvsec_gt import MvsecGT, MvsecGTError
 from learned.egodepth_geometry import relative_motion_to_pose
 from learned.egodepth_loss import STEREO_RESOLUTIONS, camera_flow_at_events, egodepth_loss
 from learned.stereo_dataset import StereoEventWindowDataset, collate_stereo_windows
@@ -98,14 +98,21 @@ def main(argv=None) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         data, gt_path, calib = given if all(given) else _simulate(Path(tmp), args.seconds, args.camera_scale,
                                                                   args.seed)
-        left, right, _ = load_stereo_cameras(calib)
-        ds = StereoEventWindowDataset([data], left, right, num_events=args.num_events, crop=(args.crop, args.crop),
-                                      num_bins=9, seed=args.seed, random_crop=True, random_start=True)
+        try:  # the readers' errors name the file and key: one line, not a traceback
+            left, right, _ = load_stereo_cameras(calib)
+            ds = StereoEventWindowDataset([data], left, right, num_events=args.num_events,
+                                          crop=(args.crop, args.crop), num_bins=9, seed=args.seed, random_crop=True,
+                                          random_start=True)
+        except (OSError, ValueError) as exc:
+            raise SystemExit(f"egodepth_loss_landscape: {exc}") from exc
         idx = np.linspace(0, len(ds) - 1, min(args.samples, len(ds))).round().astype(int)
         samples = [ds[int(i)] for i in idx]
         batch = collate_stereo_windows(samples)
-        with MvsecGT(gt_path) as gt:
-            pose_np, disp_np = ground_truth(samples, gt, left.fx, right.baseline_m)
+        try:
+            with MvsecGT(gt_path) as gt:
+                pose_np, disp_np = ground_truth(samples, gt, left.fx, right.baseline_m)
+        except (OSError, MvsecGTError) as exc:  # (the GT file's keys are read here)
+            raise SystemExit(f"egodepth_loss_landscape: {exc}") from exc
     pose, disp = torch.tensor(pose_np, dtype=torch.float32), torch.from_numpy(disp_np)
     spans = [1e3 * (s["left"]["t1_s"] - s["left"]["t0_s"]) for s in samples]
     print(f"{len(samples)} samples of {args.num_events} events, {args.crop} px crops, {np.mean(spans):.0f} ms each; "
