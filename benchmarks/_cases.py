@@ -15,10 +15,24 @@ from pathlib import Path
 
 from cmax.atomic import write_text_atomic
 from eval.simulator import simulate
+from scripts.cli import CliError, _out_folder
 from scripts.cli import main as cli
 
-__all__ = ["add_variant_options", "parse_cases", "sequence", "sequence_name", "sequence_settings", "solve_and_evaluate",
-           "variant"]
+__all__ = ["add_variant_options", "out_folder", "parse_cases", "sequence", "sequence_name", "sequence_settings",
+           "solve_and_evaluate", "variant"]
+
+
+def out_folder(path) -> Path:
+    """The scripts' ``--out`` folder, made (with its parents); SystemExit naming ``--out`` where it cannot be one (a
+    file, a folder below a file, a folder this user cannot write in: ``cmax``'s rule for an output folder), said
+    before anything is simulated, not as a traceback of ``mkdir``."""
+    try:
+        _out_folder(path, "--out")
+    except CliError as exc:
+        raise SystemExit(str(exc)) from None
+    out = Path(path)
+    out.mkdir(parents=True, exist_ok=True)
+    return out
 
 
 def add_variant_options(p: argparse.ArgumentParser) -> None:

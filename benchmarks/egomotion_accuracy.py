@@ -33,10 +33,9 @@ files ``sim_SCENE_sK_mvsec_*``), solved with ``--rectify``. ``--gyro`` (``--gyro
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 import numpy as np
-from _cases import add_variant_options, parse_cases, sequence, sequence_name, solve_and_evaluate, variant
+from _cases import add_variant_options, out_folder, parse_cases, sequence, sequence_name, solve_and_evaluate, variant
 
 from cmax.mvsec import MvsecData
 from cmax.result_file import read_result
@@ -76,8 +75,7 @@ def main(argv=None) -> int:
         raise SystemExit("--smooth-velocity applies to --method egomotion|stereo-egomotion (no linear velocity)")
     extra, tag = variant(args)
     cases = parse_cases(args.cases)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = out_folder(args.out)
     solve_args = ["--method", args.method, "--frame-step", FRAME_STEP, *extra]
     print(f"cmax solve --method {args.method} " + " ".join(f"--set {s!r}" for s in args.settings)
           + (f" --min-window-events {args.min_window_events}" if args.min_window_events else ""))

@@ -37,10 +37,9 @@ sequences named ``..._imu-NOISE`` / ``..._gb_WX_WY_WZ`` (the same events as the 
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 import numpy as np
-from _cases import add_variant_options, parse_cases, sequence, sequence_name, solve_and_evaluate, variant
+from _cases import add_variant_options, out_folder, parse_cases, sequence, sequence_name, solve_and_evaluate, variant
 
 from cmax.mvsec import MvsecData
 from cmax.result_file import read_result
@@ -111,8 +110,7 @@ def main(argv=None) -> int:
         return ((["--stereo-depth-sampling", args.stereo_depth_sampling] if args.stereo_depth_sampling else [])
                 + (["--smooth-refine"] if args.smooth_refine else []))
 
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = out_folder(args.out)
     cols = ([f"{m}: depth error at 10 m" for m in methods] + [f"{m}: ARPE / ARRE" for m in methods]
             + [f"{m}: s/window" for m in methods])
     print("| case | mean GT depth < 10 m | 10 % bar | " + " | ".join(cols) + " |")

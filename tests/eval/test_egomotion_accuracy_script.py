@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import sys
 from pathlib import Path
 
@@ -172,3 +173,17 @@ def test_fisheye_cases_are_solved_rectified(tmp_path, capsys, monkeypatch):
     res = read_result(tmp_path / "sim_outdoor_driving_s1_mvsec_dt4_rotation.h5", load_flow=False)
     assert res.attrs["rectified_events"]
     assert not (tmp_path / "sim_outdoor_driving_s1_data.hdf5").exists()
+
+
+def test_an_out_that_cannot_be_a_folder_is_refused_before_anything_runs(tmp_path, capsys, monkeypatch):
+    """--out naming a file, or a folder below one, was a traceback of mkdir (NotADirectoryError, FileExistsError);
+    it is one line naming --out (cmax's rule for an output folder), before anything is simulated."""
+    monkeypatch.setattr(_cases, "simulate", lambda *a, **k: pytest.fail("simulated"))
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    below = re.escape(f"--out {blocker}/runs: {blocker} is a file, so no folder can be made there")
+    with pytest.raises(SystemExit, match=below):
+        main(["--out", str(blocker / "runs"), "--seeds", "1", "--cases", "outdoor_driving:4"])
+    with pytest.raises(SystemExit, match=re.escape(f"--out {blocker} is a file; name a folder to write into")):
+        main(["--out", str(blocker), "--seeds", "1", "--cases", "outdoor_driving:4"])
+    assert capsys.readouterr().out == ""

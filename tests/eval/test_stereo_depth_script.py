@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import sys
 from pathlib import Path
 
@@ -82,3 +83,17 @@ def test_a_bad_case_is_named_before_anything_runs(tmp_path, capsys, case):
     with pytest.raises(SystemExit, match=f"--cases: '{case}' is not SCENE:DT"):
         main(["--out", str(tmp_path), "--cases", "outdoor_driving:4", case])
     assert capsys.readouterr().out == "" and list(tmp_path.iterdir()) == []
+
+
+def test_an_out_that_cannot_be_a_folder_is_refused_before_anything_runs(tmp_path, capsys, monkeypatch):
+    """--out naming a file, or a folder below one, was a traceback of mkdir (FileExistsError, NotADirectoryError);
+    it is one line naming --out (cmax's rule for an output folder), before anything is simulated."""
+    monkeypatch.setattr(_cases, "simulate", lambda *a, **k: pytest.fail("simulated"))
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    with pytest.raises(SystemExit, match=re.escape(f"--out {blocker} is a file; name a folder to write into")):
+        main(["--out", str(blocker), "--cases", "outdoor_driving:4"])
+    below = re.escape(f"--out {blocker}/runs: {blocker} is a file, so no folder can be made there")
+    with pytest.raises(SystemExit, match=below):
+        main(["--out", str(blocker / "runs"), "--cases", "outdoor_driving:4"])
+    assert capsys.readouterr().out == ""
