@@ -13,6 +13,7 @@ import tempfile
 import time
 
 from eval.simulator import SimConfig, list_scenes, run_simulation, simulate
+from scripts.cli import CliError, _out_folder
 
 
 def bench(scene: str, duration_s: float, write_dir: str | None, seed: int = 0) -> dict:
@@ -30,14 +31,19 @@ def bench(scene: str, duration_s: float, write_dir: str | None, seed: int = 0) -
     return {"scene": scene, "duration_s": duration_s, "seconds": dt, "events": n_ev, "render_steps": steps}
 
 
-def main() -> None:
+def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scene", default="indoor_flying", choices=list_scenes())
     ap.add_argument("--duration", type=float, default=10.0)
     ap.add_argument("--write", default=None,
                     help="also write the MVSEC files to this folder ('tmp' = temporary)")
     ap.add_argument("--all", action="store_true", help="every scene")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
+    if args.write not in (None, "tmp"):
+        try:  # (cmax's rule for an output folder: said before the warm-up, not as a traceback of mkdir)
+            _out_folder(args.write, "--write")
+        except CliError as exc:
+            ap.error(str(exc))
     scenes = list_scenes() if args.all else [args.scene]
     for scene in scenes:
         if args.write == "tmp":
