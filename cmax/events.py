@@ -45,6 +45,7 @@ __all__ = [
     "load_npz",
     "load_txt",
     "npz_time_dtype",
+    "time_resolution_rule",
     "time_windows",
     "txt_time_dtype",
     "normalised_time",
@@ -215,10 +216,7 @@ def _time_bound(value, name: str) -> float:
         step = float(np.spacing(dtype.type(abs(t))))
         what = (f"{name} = {t!r} is {dtype}, whose values are {step:.3g} s apart there; pass it as a float64 "
                 "(a Python float, or a float64 array's element)")
-        if step > TIME_STEP_ERROR_S:
-            raise EventsError(f"{what} (the window's bounds are lost)")
-        if step > TIME_STEP_WARN_S:
-            warnings.warn(f"{what} for microsecond timing", stacklevel=3)
+        time_resolution_rule(step, what, "the window's bounds are lost", 3)
     return t
 
 
@@ -784,6 +782,18 @@ TIME_STEP_ERROR_S = 1e-3
 TIME_STEP_WARN_S = 1e-6
 
 
+def time_resolution_rule(step_s: float, what: str, lost: str, stacklevel: int, refuse=None,
+                         warn_prefix: str = "") -> None:
+    """The rule for times narrower than float64 whose values are ``step_s`` seconds apart: ``refuse(f"{what}
+    ({lost})")`` raised (default :class:`EventsError`) above :data:`TIME_STEP_ERROR_S`, a warning ``f"{warn_prefix}
+    {what} for microsecond timing"`` above :data:`TIME_STEP_WARN_S` (``stacklevel`` as the caller's own
+    ``warnings.warn`` would take it). One rule for the event readers, the window bounds and the torch volume."""
+    if step_s > TIME_STEP_ERROR_S:
+        raise (EventsError if refuse is None else refuse)(f"{what} ({lost})")
+    if step_s > TIME_STEP_WARN_S:
+        warnings.warn(f"{warn_prefix}{what} for microsecond timing", stacklevel=stacklevel + 1)
+
+
 def float_time_step(dtype, ends, scale: float = 1.0) -> tuple[float, float]:
     """``(t_max, step_s)``: the largest finite ``|end|`` of times stored as the float ``dtype`` (in units of
     ``scale`` seconds) and the spacing of that dtype there, in seconds (0 without a finite end)."""
@@ -808,10 +818,7 @@ def _check_time_resolution(path: Path | None, t: np.ndarray, time_unit: str | No
             f"{'' if time_unit in (None, 's') else ' ' + time_unit}; store them as float64 seconds or integer "
             "microseconds")
     where = "" if path is None else f"{path}: "
-    if step > TIME_STEP_ERROR_S:
-        raise EventsError(f"{where}{what} (the windows' event timing is lost)")
-    if step > TIME_STEP_WARN_S:
-        warnings.warn(f"{where}{what} for microsecond timing", stacklevel=3 if path is not None else 4)
+    time_resolution_rule(step, where + what, "the windows' event timing is lost", 3 if path is not None else 4)
 
 
 def _npz_sensor_size(path: Path, what: str, value: np.ndarray) -> tuple[int, int]:

@@ -35,8 +35,6 @@ import numpy as np
 
 from .atomic import atomic_path
 from .events import (
-    TIME_STEP_ERROR_S,
-    TIME_STEP_WARN_S,
     Events,
     EventsError,
     _number,
@@ -45,6 +43,7 @@ from .events import (
     float_time_step,
     from_mvsec,
     implausible_time,
+    time_resolution_rule,
 )
 
 __all__ = [
@@ -300,10 +299,8 @@ class MvsecData(LazyHdf5):
         the larger of ``ends`` (the first and last time), a warning above a microsecond."""
         t_max, step = float_time_step(dtype, ends)
         text = f"times stored as {dtype} are {step:.3g} s apart at t = {t_max:.6g} s; store {what} as float64"
-        if step > TIME_STEP_ERROR_S:
-            raise self._err(name, f"{text} ({lost})")
-        if step > TIME_STEP_WARN_S:
-            warnings.warn(f"{self.path}: {_group_key(self.camera, name)}: {text} for microsecond timing", stacklevel=3)
+        time_resolution_rule(step, text, lost, 3, refuse=lambda message: self._err(name, message),
+                             warn_prefix=f"{self.path}: {_group_key(self.camera, name)}: ")
 
     def _dataset(self, name: str) -> h5py.Dataset:
         f = self.open()._file

@@ -19,14 +19,13 @@ is float32, as in ``cmax``. Runs on any device; not differentiable (it is the ne
 from __future__ import annotations
 
 import math
-import warnings
 from collections.abc import Sequence
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from cmax.events import TIME_STEP_ERROR_S, TIME_STEP_WARN_S, Events, EventsError
+from cmax.events import Events, EventsError, time_resolution_rule
 
 from ._checks import nonfinite_names
 from .ops import _as_offsets
@@ -69,10 +68,7 @@ def _check_time_resolution(name: str, t) -> None:
     step = torch.finfo(t.dtype).eps * 2.0 ** (math.frexp(t_max)[1] - 1) if t_max > 0 else 0.0  # (its spacing there)
     what = (f"{name}: times stored as {t.dtype} are {step:.3g} s apart at t = {t_max:.6g}; pass them as float64 "
             "seconds (torch.float64, torch.from_numpy of an Events' t)")
-    if step > TIME_STEP_ERROR_S:
-        raise EventsError(f"{what} (the windows' event timing is lost)")
-    if step > TIME_STEP_WARN_S:
-        warnings.warn(f"{what} for microsecond timing", stacklevel=4)
+    time_resolution_rule(step, what, "the windows' event timing is lost", 4)
 
 
 def _per_sample(value, num: int, dtype, device) -> Tensor | None:
