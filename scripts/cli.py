@@ -300,6 +300,18 @@ def _camchain_path(calib: str) -> Path:
         raise CliError(f"--calib: {exc}") from exc
 
 
+def _setting_item(item: str, option: str, owner: str, fields) -> tuple[str, str]:
+    """``(FIELD, VALUE text)`` of an ``option FIELD=VALUE`` item, CliError naming the item where it has no ``=`` or
+    no field of ``owner``'s ``fields`` (listed in the message)."""
+    name, sep, text = item.partition("=")
+    name = name.strip()
+    if not sep or not name:
+        raise CliError(f"{option} {item!r}: expected FIELD=VALUE")
+    if name not in fields:
+        raise CliError(f"{option} {item!r}: {owner} has no field {name!r}; its fields: {', '.join(fields)}")
+    return name, text
+
+
 def _with_settings(config, settings):
     """``config`` (a frozen config dataclass) with the ``--set FIELD=VALUE`` items applied (CliError naming
     the item for an unknown field, a value that is not a Python literal, or one the config rejects)."""
@@ -308,13 +320,7 @@ def _with_settings(config, settings):
     fields = {f.name for f in dataclasses.fields(config)}
     changes = {}
     for item in settings:
-        name, sep, text = item.partition("=")
-        name = name.strip()
-        if not sep or not name:
-            raise CliError(f"--set {item!r}: expected FIELD=VALUE")
-        if name not in fields:
-            raise CliError(f"--set {item!r}: {type(config).__name__} has no field {name!r}; its fields: "
-                           f"{', '.join(sorted(fields))}")
+        name, text = _setting_item(item, "--set", type(config).__name__, sorted(fields))
         default = getattr(config, name)
         try:
             value = ast.literal_eval(text.strip())
@@ -1311,13 +1317,7 @@ def _protocol_with_settings(name: str, settings):
     fields = [f.name for f in dataclasses.fields(FlowProtocol)]
     changes = {}
     for item in settings:
-        field, sep, text = item.partition("=")
-        field = field.strip()
-        if not sep or not field:
-            raise CliError(f"--protocol-set {item!r}: expected FIELD=VALUE")
-        if field not in fields:
-            raise CliError(f"--protocol-set {item!r}: FlowProtocol has no field {field!r}; its fields: "
-                           f"{', '.join(fields)}")
+        field, text = _setting_item(item, "--protocol-set", "FlowProtocol", fields)
         try:
             value = ast.literal_eval(text.strip())
         except (ValueError, SyntaxError):

@@ -13,6 +13,7 @@ from cmax.result_file import SolveResult, read_result, write_result
 from eval.baselines import egodepth_baseline, load_training_statistics, training_statistics
 from eval.mvsec_gt import MvsecGT, MvsecGTError, write_mvsec_gt
 from scripts.cli import main
+from tests._h5reads import recorded_reads
 
 H, W = 12, 16
 CAM = PinholeCamera(20.0, 20.0, 7.5, 5.5, (H, W))
@@ -263,18 +264,12 @@ def test_cmax_baseline_is_written_window_by_window_without_reading_the_like_s_ma
     like = write_result(tmp_path / "like.h5", like_mem)
     calib = tmp_path / "calib.txt"
     calib.write_text("20.0 20.0 7.5 5.5\n")
-    reads = []
     getitem = h5py.Dataset.__getitem__
-
-    def counted(self, args, *rest, **kw):
-        reads.append((self.file.filename, self.name))
-        return getitem(self, args, *rest, **kw)
-
-    monkeypatch.setattr(h5py.Dataset, "__getitem__", counted)
+    reads = recorded_reads(monkeypatch)
     assert main(["baseline", "--like", str(like), "--train-stats", str(stats_json), "--calib", str(calib),
                  "--out", str(tmp_path / "base.h5")]) == 0
     monkeypatch.setattr(h5py.Dataset, "__getitem__", getitem)
-    of_like = {name for file, name in reads if file == str(like)}
+    of_like = {r.name for r in reads if r.file == str(like)}
     assert "/status" in of_like and not of_like & {"/flow_px_per_s", "/inverse_depth"}, of_like
     got = read_result(tmp_path / "base.h5")
     want = read_result(write_result(tmp_path / "ref.h5", egodepth_baseline(like_mem, stats, CAM)))

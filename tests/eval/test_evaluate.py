@@ -30,6 +30,7 @@ from eval.metrics import arpe_deg, pose_at, relative_pose
 from eval.mvsec_gt import MvsecGT, write_mvsec_gt
 from eval.protocols import EvaluatedSection, FlowProtocol, get_protocol
 from eval.tables import depth_table, egomotion_table, flow_table, load_results
+from tests._h5reads import recorded_reads
 from tests._proc import ROOT
 
 H, W = 30, 40
@@ -1097,17 +1098,10 @@ def test_dense_depth_maps_are_read_a_window_at_a_time(seq, tmp_path, monkeypatch
     inv = (0.2 + 0.01 * np.arange(k, dtype=np.float32))[:, None, None] * np.ones((k, H, W), np.float32)
     pred = make_pred(tmp_path / "i.h5", seq["data"], 1, lambda k, t0, t1: V, extras={"inverse_depth": inv},
                      attrs={"method": "toy", "inverse_depth_unit": "1/m"})
-    reads = []
     getitem = h5py.Dataset.__getitem__
-
-    def counted(self, args, *rest, **kw):
-        out = getitem(self, args, *rest, **kw)
-        if self.name == "/inverse_depth":
-            reads.append(np.shape(out))
-        return out
-
-    monkeypatch.setattr(h5py.Dataset, "__getitem__", counted)
+    recorded = recorded_reads(monkeypatch)
     m = run(seq, pred, tmp_path / "lazy", figures=2)
+    reads = [r.shape for r in recorded if r.name == "/inverse_depth"]
     assert reads and all(shape == (H, W) for shape in reads), reads  # one window a read, never the whole array
     monkeypatch.setattr(h5py.Dataset, "__getitem__", getitem)
     whole = ev_mod.read_result

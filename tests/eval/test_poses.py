@@ -12,6 +12,7 @@ from scipy.spatial.transform import Rotation
 from cmax.result_file import SolveResult, write_result
 from eval.evaluate import EvaluationError
 from eval.poses import evaluate_poses, read_tum_poses
+from tests._h5reads import recorded_reads
 
 
 def _quat_xyzw(R: np.ndarray) -> tuple[float, float, float, float]:
@@ -229,7 +230,6 @@ def test_a_rectification_matrix_written_to_five_decimals_turns_the_result(tmp_pa
 def test_evaluate_poses_reads_no_dense_depth_map_of_the_result(tmp_path, monkeypatch):
     """``cmax evaluate-poses`` needs the (K, 3) velocities; the result's dense (K, H, W) inverse depth was read
     whole too (0.36 MB a window at 260 x 346: gigabytes for a long sequence). It is not read now."""
-    import h5py
 
     ts = 100.0 + 0.05 * np.arange(6)
     gt_txt = tmp_path / "groundtruth.txt"
@@ -242,14 +242,8 @@ def test_evaluate_poses_reads_no_dense_depth_map_of_the_result(tmp_path, monkeyp
                                                    "linear_velocity": np.tile([1.0, 0, 0], (k, 1)),
                                                    "inverse_depth": np.full((k, 3, 4), 0.2, np.float32)},
                                    attrs={"method": "egomotion"}))
-    reads = []
-    getitem = h5py.Dataset.__getitem__
-
-    def counted(self, args, *rest, **kw):
-        reads.append(self.name)
-        return getitem(self, args, *rest, **kw)
-
-    monkeypatch.setattr(h5py.Dataset, "__getitem__", counted)
+    recorded = recorded_reads(monkeypatch)
     m = evaluate_poses(pred, gt_txt)
+    reads = [r.name for r in recorded]
     assert m["n_windows_ok"] == k and "/angular_velocity_rad_per_s" in reads
     assert "/inverse_depth" not in reads, reads

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from scripts.cli import main
+from tests._h5reads import recorded_reads
 from tests.eval.test_evaluate import V, make_pred, make_sequence
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -93,19 +94,13 @@ def test_a_result_s_dense_per_window_maps_are_not_read(files, tmp_path, capsys, 
     pred = make_pred(tmp_path / "d.h5", files["data"], 1, lambda k, t0, t1: V,
                      extras={"inverse_depth": np.full((k, *files_size(files)), 0.25, np.float32),
                              "angular_velocity_rad_per_s": np.zeros((k, 3))})
-    reads = []
-    getitem = h5py.Dataset.__getitem__
-
-    def counted(self, args, *rest, **kw):
-        reads.append(self.name)
-        return getitem(self, args, *rest, **kw)
-
-    monkeypatch.setattr(h5py.Dataset, "__getitem__", counted)
+    reads = recorded_reads(monkeypatch)
     rc, out, err = cli(capsys, pred, "--json")
     assert rc == 0, err
     extras = json.loads(out)["extras"]
     assert extras["inverse_depth"] == [k, *files_size(files)] and extras["angular_velocity_rad_per_s"] == [k, 3]
-    assert "/status" in reads and "/inverse_depth" not in reads, reads
+    names = {r.name for r in reads}
+    assert "/status" in names and "/inverse_depth" not in names, reads
 
 
 def files_size(files) -> tuple[int, int]:
