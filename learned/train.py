@@ -873,11 +873,14 @@ def check_device(device: str, config_name: str = "TrainConfig") -> None:
 
 
 def _ignore_sigint(_worker_id: int) -> None:
-    """DataLoader worker start: Ctrl-C and SIGTERM are the main process's to handle (it stops the workers
-    itself), so a worker does not die of one first (a terminal's Ctrl-C and a batch system's SIGTERM reach
-    every process of the job) and turn the interrupt into a worker failure."""
+    """DataLoader worker start: Ctrl-C is the main process's to handle (it stops the workers itself), so a worker
+    does not die of it first (a terminal's Ctrl-C reaches every process of the job) and turn the interrupt into a
+    worker failure. A SIGTERM ends a worker (its default, not the trainer's handler the fork copied): it is how
+    Python's multiprocessing ends the workers left at exit, after a run stopped by an error. (Ignored, as they
+    were for a while, a run that failed with workers waited at exit for ever.) A job-wide SIGTERM that ends
+    them is the trainer's stop, not a worker failure (see :func:`_run_training`)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
 def remove_stale_temporaries(run_dir: Path) -> None:
@@ -1329,6 +1332,13 @@ def _run_training(config, run_dir: Path, ckpt: dict | None, model: torch.nn.Modu
     except RuntimeError as exc:
         if type(exc) is not RuntimeError or not str(exc).startswith(_WORKER_DIED):
             raise
+        if interrupt["asked"] and interrupts.last_signal() == signal.SIGTERM:
+            # (a SIGTERM sent to every process of the job ended the workers too: the stop it asked for, the step
+            # under way lost with them; torch's SIGCHLD handler may have raised anywhere, so no checkpoint of it)
+            bar.write(f"terminated (SIGTERM): the data-loading workers ended with it; the last good checkpoint is "
+                      f"kept ({_last_good(ckpt_path)})", file=sys.stderr)
+            interrupts.note(signal.SIGTERM)
+            raise KeyboardInterrupt from exc
         # (torch raises it from its SIGCHLD handler: wherever the loop was, a checkpoint's atomic save included)
         raise TrainingError(f"step {step + 1}: a data-loading worker died ({' '.join(str(exc).split())}; one killed by "
                             "SIGKILL, 'Killed', is most often the system's out-of-memory killer's: each worker is a "

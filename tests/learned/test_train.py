@@ -347,16 +347,79 @@ def test_a_sigterm_finishes_the_step_checkpoints_it_and_is_named(straight, sim_f
     assert resumed["start_step"] == 2 and resumed["losses"] == summary["losses"][2:]
 
 
-def test_data_loading_workers_leave_ctrl_c_and_sigterm_to_the_trainer():
-    # a terminal's Ctrl-C and a batch system's SIGTERM reach every process of the job: a worker that died of one
-    # would turn the trainer's orderly stop (the step's checkpoint) into "a data-loading worker died"
+def test_data_loading_workers_leave_ctrl_c_to_the_trainer_and_end_by_sigterm():
+    # a terminal's Ctrl-C reaches every process of the job: a worker that died of it would turn the trainer's
+    # orderly stop (the step's checkpoint) into "a data-loading worker died". A SIGTERM ends a worker (its
+    # default, not the trainer's handler copied by the fork): Python's multiprocessing ends the workers left at exit
+    # by it (ignored, a run that failed with workers waited at exit for ever)
     outer = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
+        signal.signal(signal.SIGTERM, lambda signum, frame: None)  # (as the trainer's, which the fork copies)
         train_mod._ignore_sigint(0)
-        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN and signal.getsignal(signal.SIGTERM) is signal.SIG_IGN
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN and signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
     finally:
         for s, handler in outer.items():
             signal.signal(s, handler)
+
+
+_FAIL_WITH_A_WORKER = """
+import dataclasses, sys
+from learned.train import train
+from tests.learned.test_train import CFG
+try:
+    train(dataclasses.replace(CFG, num_workers=1, checkpoint_every=1), sys.argv[1], sys.argv[2], progress=False)
+except ValueError as exc:
+    print(type(exc).__name__)
+"""
+
+
+def test_a_run_stopped_by_an_error_with_workers_exits(sim_file, tmp_path):
+    """A run that stops with an error while its DataLoader worker is alive (the worker kept by the traceback's
+    frames) must let the process exit: multiprocessing ends such workers at exit by SIGTERM, which the workers
+    had been made to ignore, so the process waited for ever after the error."""
+    import subprocess
+    import sys
+
+    import h5py
+
+    from tests._proc import ROOT
+
+    bad = tmp_path / "bad_data.hdf5"
+    shutil.copyfile(sim_file, bad)
+    with h5py.File(bad, "r+") as f:
+        n = f["davis/left/events"].shape[0]
+        checked = set(np.linspace(0, n - 1, 65).round().astype(int).tolist())
+        row = next(i for i in range(3000, n) if i not in checked)
+        values = f["davis/left/events"][row]
+        values[2] = np.nan
+        f["davis/left/events"][row] = values
+    try:
+        done = subprocess.run([sys.executable, "-c", _FAIL_WITH_A_WORKER, str(bad), str(tmp_path / "run")],
+                              capture_output=True, text=True, timeout=240, cwd=ROOT)
+    except subprocess.TimeoutExpired:
+        pytest.fail("the failed run's process did not exit (its data-loading worker ignores SIGTERM?)")
+    assert done.returncode == 0 and done.stdout.strip() == "TrainingDataError", done.stderr
+
+
+def test_a_job_wide_sigterm_that_ends_the_workers_is_the_trainers_stop(straight, sim_file, tmp_path, monkeypatch):
+    """A SIGTERM sent to every process of the job (scancel, a container's stop) ends the workers by it: the run
+    stops as terminated (KeyboardInterrupt, the signal recorded for the command's status 143), keeping the last
+    good checkpoint, not as "a data-loading worker died"."""
+    from cmax import interrupts
+
+    main_pid, real = os.getpid(), train_mod._AtEpoch.__getitem__
+
+    def job_stopped_in_epoch_1(self, key):  # (the trainer's SIGTERM first, then the worker's own)
+        if key[0] == 1 and os.getpid() != main_pid:
+            os.kill(main_pid, signal.SIGTERM)
+            os.kill(os.getpid(), signal.SIGTERM)
+        return real(self, key)
+
+    monkeypatch.setattr(train_mod._AtEpoch, "__getitem__", job_stopped_in_epoch_1)
+    with interrupts.recording(), pytest.raises(KeyboardInterrupt):
+        train(dataclasses.replace(CFG, num_workers=1), sim_file, tmp_path, progress=False)
+    assert interrupts.last_signal() == signal.SIGTERM
+    assert load_checkpoint(tmp_path / "checkpoint.pt")["step"] >= 3
 
 
 _HOLD_LOCK = """
