@@ -70,6 +70,7 @@ string; :func:`load_checkpoint` tells the two kinds apart by name (:data:`KNOWN_
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import errno
@@ -1243,6 +1244,7 @@ def _run_training(config, run_dir: Path, ckpt: dict | None, model: torch.nn.Modu
     main_thread = threading.current_thread() is threading.main_thread()
     previous = {signum: signal.signal(signum, ask_to_stop) for signum in interrupts.STOP_SIGNALS
                 if main_thread and signal.getsignal(signum) is not signal.SIG_IGN}
+    loaded = None
     try:
         if resume and 0 < step < config.steps and step % config.checkpoint_every == 0:
             # a periodic checkpoint whose validation never ran (a Ctrl-C during that step, or the validation
@@ -1262,6 +1264,11 @@ def _run_training(config, run_dir: Path, ckpt: dict | None, model: torch.nn.Modu
                 batch = next(loaded)
             except StopIteration:
                 break
+            except (ConnectionError, EOFError) as exc:  # (a worker's end seen on its connection before its SIGCHLD)
+                died = _dead_worker_error(loaded)
+                if died is None:
+                    raise
+                raise died from exc
             except ValueError as exc:  # a window of the data that is not valid events (each checked as it is read)
                 at = (epoch + 1, 0) if position >= batches_per_epoch else (epoch, position)
                 raise TrainingDataError(f"step {step + 1}: the training data: {_loader_error(exc)} (samples "
@@ -1332,6 +1339,7 @@ def _run_training(config, run_dir: Path, ckpt: dict | None, model: torch.nn.Modu
     except RuntimeError as exc:
         if type(exc) is not RuntimeError or not str(exc).startswith(_WORKER_DIED):
             raise
+        _stop_workers(loaded)  # (first: torch's SIGCHLD handler raises again while their pids are registered)
         if interrupt["asked"] and interrupts.last_signal() == signal.SIGTERM:
             # (a SIGTERM sent to every process of the job ended the workers too: the stop it asked for, the step
             # under way lost with them; torch's SIGCHLD handler may have raised anywhere, so no checkpoint of it)
@@ -1346,6 +1354,7 @@ def _run_training(config, run_dir: Path, ckpt: dict | None, model: torch.nn.Modu
                             f"({_last_good(ckpt_path)}); continue it with resume=True (--resume), with fewer "
                             "num_workers where memory ran out (a resume may change them)") from exc
     finally:
+        _stop_workers(loaded)
         for signum, handler in previous.items():
             if handler is None:  # (a handler not set from Python)
                 handler = signal.default_int_handler if signum == signal.SIGINT else signal.SIG_DFL
@@ -1357,6 +1366,31 @@ def _run_training(config, run_dir: Path, ckpt: dict | None, model: torch.nn.Modu
     return {"steps": step, "start_step": start_step, "final_loss": losses[-1] if losses else None,
             "losses": losses, "validation": validations, "checkpoint": ckpt_path, "metrics": metrics_path,
             "seconds": time.perf_counter() - t_start}
+
+
+def _stop_workers(loaded) -> None:
+    """Shut a DataLoader iterator's worker processes down (where it has them), which also takes their pids off
+    torch's SIGCHLD watch: while they are on it, the death of one raised its RuntimeError again wherever the
+    stopping run was (releasing the run's lock, say), past the handler that names the step."""
+    shutdown = getattr(loaded, "_shutdown_workers", None)
+    if shutdown is not None:
+        with contextlib.suppress(Exception):
+            shutdown()
+
+
+def _dead_worker_error(loaded) -> RuntimeError | None:
+    """torch's RuntimeError for a DataLoader worker that died ("DataLoader worker (pid N) is killed by signal:
+    ..."), where one did; the workers then shut down. A worker's death can reach the trainer first as the end of
+    its connection (ConnectionResetError, EOFError), before torch's SIGCHLD handler raises that error."""
+    from torch.utils.data._utils import signal_handling
+
+    try:
+        signal_handling._error_if_any_worker_fails()
+    except RuntimeError as exc:
+        if str(exc).startswith(_WORKER_DIED):
+            _stop_workers(loaded)
+            return exc
+    return None
 
 
 #: How torch's DataLoader starts the RuntimeError of a worker process that died (killed by a signal, or exited)

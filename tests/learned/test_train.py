@@ -1404,3 +1404,30 @@ def test_resume_of_a_run_saved_before_a_field_existed(straight, sim_file, tmp_pa
               progress=False)
     out = train(dataclasses.replace(CFG, steps=7), sim_file, tmp_path / "run", resume=True, progress=False)
     assert out["start_step"] == 6 and out["steps"] == 7
+
+
+def test_a_workers_death_seen_first_on_its_connection_is_named_and_its_pids_unwatched(monkeypatch):
+    """A worker's SIGKILL can reach the trainer first as the end of its connection (ConnectionResetError from the
+    loader), torch's SIGCHLD handler raising "DataLoader worker (pid N) is killed" only later, wherever the stopping
+    run then was (releasing its lock: a bare RuntimeError past the handler that names the step, seen in CI). The
+    death is read from torch's worker check there, and the workers are shut down, which takes their pids off the
+    SIGCHLD watch."""
+    from torch.utils.data._utils import signal_handling
+
+    class Loaded:
+        shut = 0
+
+        def _shutdown_workers(self):
+            self.shut += 1
+
+    died = RuntimeError("DataLoader worker (pid 123) is killed by signal: Killed. ")
+
+    def fails():
+        raise died
+
+    loaded = Loaded()
+    monkeypatch.setattr(signal_handling, "_error_if_any_worker_fails", fails)
+    assert train_mod._dead_worker_error(loaded) is died and loaded.shut == 1
+    monkeypatch.setattr(signal_handling, "_error_if_any_worker_fails", lambda: None)
+    assert train_mod._dead_worker_error(loaded) is None and loaded.shut == 1  # (a reset of another cause: raised)
+    train_mod._stop_workers(None)  # (no loader yet, or workers = 0: nothing to stop)
