@@ -1168,9 +1168,12 @@ def test_a_data_loading_worker_that_dies_stops_the_run_naming_the_step_and_the_r
         return real(self, key)
 
     monkeypatch.setattr(train_mod._AtEpoch, "__getitem__", dies_in_epoch_1)
-    with pytest.raises(TrainingError, match=r"step [4-6]: a data-loading worker died \(DataLoader worker \(pid \d+\) "
-                                            r"is killed by signal: Killed.*last good checkpoint is kept \(.*step 3\); "
-                                            r"continue it with resume=True \(--resume\)"):
+    # (torch says it one of two ways, by which of its checks saw the death first: its SIGCHLD handler's "is killed
+    # by signal: Killed", or the loader's wait for the batch, "exited unexpectedly")
+    with pytest.raises(TrainingError, match=r"step [4-6]: a data-loading worker died \(DataLoader worker \(pid(\(s\))? "
+                                            r"\d+\) (is killed by signal: Killed|exited unexpectedly).*last good "
+                                            r"checkpoint is kept \(.*step 3\); continue it with resume=True "
+                                            r"\(--resume\)"):
         train(dataclasses.replace(CFG, num_workers=1), sim_file, tmp_path, progress=False)
     monkeypatch.setattr(train_mod._AtEpoch, "__getitem__", real)
     resumed = train(dataclasses.replace(CFG, num_workers=1), sim_file, tmp_path, resume=True, progress=False)
