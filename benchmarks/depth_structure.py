@@ -31,7 +31,7 @@ import sys
 import numpy as np
 
 from cmax.mvsec import MvsecData
-from cmax.result_file import inverse_depth_is_metric, read_result
+from cmax.result_file import depth_unit_problem, inverse_depth_is_metric, read_result
 from eval.mvsec_gt import MvsecGT
 
 __all__ = ["depth_structure", "main"]
@@ -60,11 +60,9 @@ def depth_structure(data_path, gt_path, result_path, cutoff_m: float = 10.0) -> 
         raise ValueError(f"{result_path}: its inverse_depth is not metric: the file has no inverse_depth_unit "
                          f"attribute, and its method {r.attrs.get('method')!r} / linear_velocity_unit "
                          f"{r.attrs.get('linear_velocity_unit')!r} say a monocular, relative depth")
-    depth_unit = r.attrs.get("depth_unit")
-    if key == "depth_m" and depth_unit is not None and depth_unit != "m":
-        # (as cmax evaluate refuses it: a depth in mm was scored as metres, 1000 times off, without a word)
-        raise ValueError(f"{result_path}: attribute depth_unit is {depth_unit!r}, but depth_m is depth in metres "
-                         "(the README's result file): store it in metres, depth_unit \"m\"")
+    problem = depth_unit_problem(r.attrs) if key == "depth_m" else None
+    if problem:  # (as cmax evaluate refuses it)
+        raise ValueError(f"{result_path}: {problem}")
     gt = MvsecGT(gt_path)
     dts = gt.depth_ts
     corr, err, const, scaled = [], [], [], []

@@ -70,6 +70,7 @@ __all__ = [
     "WindowArray",
     "WindowRecord",
     "dataset_attrs",
+    "depth_unit_problem",
     "positive_whole",
     "read_result",
     "read_window_array",
@@ -105,6 +106,17 @@ def inverse_depth_is_metric(attrs: dict) -> bool:
     if "inverse_depth_unit" in attrs:
         return attrs["inverse_depth_unit"] == METRIC_INVERSE_DEPTH_UNIT
     return attrs.get("method") != "egomotion" and not str(attrs.get("linear_velocity_unit", "")).startswith("unit")
+
+
+def depth_unit_problem(attrs: dict) -> str | None:
+    """Why a result's ``depth_m`` cannot be read as metres, the README's unit: its ``depth_unit`` attribute names
+    another (a depth in mm was scored as metres, 1000 times off, without a word); None where the attribute says
+    ``m`` or is not there."""
+    unit = attrs.get("depth_unit")
+    if unit is None or unit == "m":
+        return None
+    return (f"attribute depth_unit is {unit!r}, but depth_m is depth in metres (the README's result file): store "
+            "it in metres, depth_unit \"m\"")
 
 
 #: The camera frame the velocities of a result are in (``frame`` attribute of the velocity datasets).

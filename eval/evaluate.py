@@ -148,7 +148,13 @@ from cmax.atomic import DISK_FULL, sweep_once, temp_prefix, write_text_atomic
 from cmax.events import EventsError, _number
 from cmax.locks import exclusive_lock
 from cmax.mvsec import MvsecData, MvsecFormatError
-from cmax.result_file import ResultFileError, inverse_depth_is_metric, read_result, read_window_flow
+from cmax.result_file import (
+    ResultFileError,
+    depth_unit_problem,
+    inverse_depth_is_metric,
+    read_result,
+    read_window_flow,
+)
 from cmax.se3 import twist_to_pose
 from cmax.stereo import NO_MOTION_DEPTH
 from eval._checks import flag, real_array
@@ -393,11 +399,9 @@ class _Inputs:
                                       f"(K windows{', H, W' if len(shape) == 2 else ', 3'})")
             if arr is not None and arr.dtype.kind not in "fiu":  # (strings: numpy's bare ValueError in the scoring)
                 raise EvaluationError(f"{self.pred_path}: {key} must hold numbers, got {arr.dtype}")
-        depth_unit = self.pred.attrs.get("depth_unit")
-        if "depth_m" in self.pred.extras and depth_unit is not None and depth_unit != "m":
-            # (it was scored as metres all the same: a depth in mm 1000 times off, without a word)
-            raise EvaluationError(f"{self.pred_path}: attribute depth_unit is {depth_unit!r}, but depth_m is depth in "
-                                  "metres (the README's result file): store it in metres, depth_unit \"m\"")
+        problem = depth_unit_problem(self.pred.attrs) if "depth_m" in self.pred.extras else None
+        if problem:
+            raise EvaluationError(f"{self.pred_path}: {problem}")
 
         if check_names:
             problem = sequence_name_mismatch({"data": self.data_path, "GT": self.gt_path},
