@@ -375,7 +375,7 @@ def main(argv=None) -> int:
     print(_timing.machine_line())
     for name, ev, t0, t1, _ in wins[1:] if args.quick else wins:
         win = solver._prepare(ev, t0, t1)
-        start = solver._flow_start(ev, t0, t1, win, [0])
+        start = solver._flow_start(win.events, t0, t1, win, [0])
         if start is None:
             print(f"{name}: no flow start")
             continue

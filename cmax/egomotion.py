@@ -695,10 +695,12 @@ class EgomotionSolver(RotationSolver):
         if self._patch_flow is None:
             c = self.config
             # (its search within the margin, which bounds the flow: a margin under the default 24 px search range
-            # failed PatchFlowConfig's check at every window, "search_range_px must not exceed canvas_margin_px")
+            # failed PatchFlowConfig's check at every window, "search_range_px must not exceed canvas_margin_px";
+            # no hot-pixel filter of its own: it is given the window's events less their hot pixels', by this
+            # config's hot_pixel_factor, whose 0 is then off here too)
             self._patch_flow = PatchFlowSolver(self.shape, PatchFlowConfig(
                 patch_size=c.init_patch_size, eps=c.eps, canvas_margin_px=c.canvas_margin_px, tau_refs=c.tau_refs,
-                dither_seed=c.dither_seed,
+                dither_seed=c.dither_seed, hot_pixel_factor=0.0,
                 search_range_px=min(PatchFlowConfig.search_range_px, float(c.canvas_margin_px))))
         return self._patch_flow
 

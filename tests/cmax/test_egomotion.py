@@ -615,3 +615,20 @@ def test_a_hot_pixel_does_not_hide_the_rotation():
     assert off.status == "no_motion"  # what the filter prevents
     with pytest.raises(ValueError, match="hot_pixel_factor"):
         EgomotionConfig(hot_pixel_factor=-1.0)
+
+
+def test_the_6dof_flow_start_filters_hot_pixels_by_the_egomotion_config_alone(monkeypatch):
+    """The 6-DoF solve's patch-flow start is given the window's events less their hot pixels' (by the
+    EgomotionConfig's factor); its own PatchFlowConfig filtered them again with the patch solver's default, so
+    hot_pixel_factor=0 (off) still dropped hot pixels there, and every window paid a second pass."""
+    import cmax.patch_flow as patch_flow
+
+    win = make_window("rotation", SHAPE, omega=0.02, max_events=4000, seed=2)
+    factors = []
+    real = patch_flow.without_hot_pixels
+    monkeypatch.setattr(patch_flow, "without_hot_pixels", lambda ev, w, f: factors.append(f) or real(ev, w, f))
+    for factor in (0.0, 50.0):
+        factors.clear()
+        EgomotionSolver(CAM, EgomotionConfig(hot_pixel_factor=factor, rigid_max_iter=(2, 2))).solve(
+            win.events, win.t0_s, win.t1_s)
+        assert factors and set(factors) == {0.0}, factors  # (the flow start: no filter of its own)
