@@ -18,7 +18,7 @@ is dropped, never wrapped. The average-timestamp image of polarity p at referenc
     S1_p(q) = sum_i [p_i = p] k_b(q_x - x'_i) k_b(q_y - y'_i),
 
 where the event's own timestamp is used at every reference (as the paper says; using ``1 - tau`` for
-the backward term has a degenerate minimum). The loss (eqs. 6-8) is
+the backward term has a degenerate minimum). The loss (eqs. 7-8) is
 
     L = sum_refs  sum_q (T_+(q)^2 + T_-(q)^2) / Z_ref,
 

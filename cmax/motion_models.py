@@ -3,7 +3,7 @@
 The instantaneous motion field of a static scene seen by a camera with angular velocity ``w`` and
 linear velocity ``v`` (both in the camera's own frame; a scene point moves as ``dP/dt = -v - w x P``),
 at normalised coordinates ``(xn, yn)`` with inverse depth ``rho = 1 / Z`` (Longuet-Higgins & Prazdny;
-the rigid field the paper's egomotion network renders, Zhu et al. 2019 sec. 4):
+the rigid field the paper's egomotion network renders, Zhu et al. 2019 sec. 3.4):
 
     du_n = rho (-v_x + xn v_z) + xn yn w_x - (1 + xn^2) w_y + yn w_z
     dv_n = rho (-v_y + yn v_z) + (1 + yn^2) w_x - xn yn w_y - xn w_z

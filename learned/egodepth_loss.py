@@ -6,7 +6,7 @@ with the paper's weights ``lambda_2..4 = 1.0, 0.1, 0.2``, applied at every decod
 ``scale_weights``, default 1) and summed. For each camera c in (left, right) and scale s, from the
 network's disparity ``d_c,s`` (px of the scale's grid) and pose of that camera's volume:
 
-* **temporal** (eqs. 4-8, 11-12): ``d_c,s`` upsampled to the input resolution
+* **temporal** (eqs. 4-8, 12-13): ``d_c,s`` upsampled to the input resolution
   (:func:`learned.egodepth_geometry.upsample_disparity`), the rigid flow in px per bin through the
   camera (:func:`learned.egodepth_geometry.flow_from_disparity_pose`: intrinsics of the crop,
   baseline), sampled at the events (:func:`learned.losses.sample_flow_at_events`), times ``B - 1``

@@ -1,4 +1,4 @@
-"""Training loss of the flow network (Zhu et al. 2019, eqs. 4-10): timestamp loss at every decoder
+"""Training loss of the flow network (Zhu et al. 2019, eqs. 4-11): timestamp loss at every decoder
 scale plus Charbonnier smoothness.
 
 For each flow of the network (:class:`learned.network.FlowNet`, coarse to fine, px per bin of the

@@ -5,7 +5,7 @@ network and the CMax solvers the same way.
 Windows: grayscale frame ``i`` to frame ``i + dt`` (:meth:`cmax.mvsec.MvsecData.frame_windows`). The
 network sees the ``num_events`` events centred on the window (centred on the event at the window's
 mid time; shifted to stay inside the file; all events if the file holds fewer), as in the paper
-(Zhu et al. 2019, sec. 5.2: 15000 events indoors, 30000 outdoors; default here the checkpoint's
+(Zhu et al. 2019, sec. 4.2: 15000 events indoors, 30000 outdoors; default here the checkpoint's
 training N). Input region (``region``):
 
 * ``"crop"`` (default): the central crop of the training size (256 x 256 in the paper); the flow

@@ -12,7 +12,7 @@ Definition (per sample, all refs ``tau_ref`` of ``tau_refs``):
   (``x0 = floor(x')``, ``fx = x' - x0``; weight outside the image dropped, never wrapped) of the
   per-polarity images ``S1`` (summed weights) and ``St`` (summed weighted timestamps ``tau_i``);
 * ``T = St / (S1 + eps)`` (eq. 5) on cells with weight (0 elsewhere);
-* ``L = sum_refs sum_q (T_+(q)^2 + T_-(q)^2) / Z_ref`` (eqs. 6-8), ``Z_ref`` = the number of
+* ``L = sum_refs sum_q (T_+(q)^2 + T_-(q)^2) / Z_ref`` (eqs. 7-8), ``Z_ref`` = the number of
   (pixel, polarity) cells with weight if ``normalize`` is True / ``"touched"`` (a constant for the
   gradient), the soft cell count ``sum_q S1 / (S1 + eps)`` for ``"soft"`` (differentiated), else 1.
 

@@ -156,7 +156,7 @@ def batched_event_volume(x: Tensor, y: Tensor, t: Tensor, p: Tensor, offsets: Te
     duration = torch.where(positive, t1 - t0, torch.ones_like(t1))
     last_bin = torch.where(positive, torch.full_like(t1, float(nb - 1)), torch.zeros_like(t1))
     batch = torch.repeat_interleave(torch.arange(num, device=device), counts.to(device), output_size=n)
-    tstar = ((t64 - t0[batch]) / duration[batch]) * last_bin[batch]  # eq. 2
+    tstar = ((t64 - t0[batch]) / duration[batch]) * last_bin[batch]  # eq. 1
     xf = x.to(torch.float64)
     yf = y.to(torch.float64)
     if split_polarity:
@@ -184,7 +184,7 @@ def batched_event_volume(x: Tensor, y: Tensor, t: Tensor, p: Tensor, offsets: Te
                 ok = ok_y & (xx >= 0) & (xx <= w - 1)
                 q = (base + (chan_off + torch.where(ok, bb, 0.0).to(torch.int64)) * hw
                      + torch.where(ok, yy, 0.0).to(torch.int64) * w + torch.where(ok, xx, 0.0).to(torch.int64))
-                val = torch.where(ok, wgt * wt * wy * wx, 0.0)  # eq. 1, the kernel's product order
+                val = torch.where(ok, wgt * wt * wy * wx, 0.0)  # eq. 2, the kernel's product order
                 out.index_add_(0, q, val.to(accumulate_dtype))
     return out.to(torch.float32).view(num, channels, h, w)
 
