@@ -261,7 +261,8 @@ class DsecEvents(LazyHdf5):
             if steps.size and steps.min() < 0:
                 k = int(np.argmax(steps < 0)) + (i0 if last is None else i0 - 1)
                 raise DsecFormatError(f"{self.path}: events/t: not sorted (event {k + 1} is earlier than "
-                                      f"event {k})")
+                                      f"event {k}); the windows are cut by time: sort the events by t (x, y, p "
+                                      "alike), a stable sort")
             last = t[-1]
             yield i0, self.seconds(t)
 

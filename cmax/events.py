@@ -49,6 +49,7 @@ __all__ = [
     "time_windows",
     "txt_time_dtype",
     "normalised_time",
+    "unsorted_note",
     "without_hot_pixels",
 ]
 
@@ -286,10 +287,13 @@ def _validate(x, y, t, p, sensor_size) -> None:
             raise EventValuesError(f"field {name!r} holds {bad} NaN/inf value(s)")
     if n and not np.all((p == 1) | (p == -1)):
         raise EventValuesError("polarity must be -1 or +1 after conversion")
-    if n and n > 1 and np.any(np.diff(t) < 0):
-        first = int(np.argmax(np.diff(t) < 0))
-        raise EventValuesError(f"timestamps are not sorted: t[{first}]={float(t[first])!r} > "
-                               f"t[{first + 1}]={float(t[first + 1])!r}")
+    if n and n > 1:
+        steps = np.diff(t)
+        back = steps < 0
+        if back.any():
+            first = int(np.argmax(back))
+            raise EventValuesError(f"timestamps are not sorted: t[{first}]={float(t[first])!r} > "
+                                   f"t[{first + 1}]={float(t[first + 1])!r} ({unsorted_note(steps, back)})")
     if sensor_size is not None:  # already two positive ints (_sensor_size)
         h, w = sensor_size
         if n:
@@ -298,6 +302,17 @@ def _validate(x, y, t, p, sensor_size) -> None:
                     f"coordinates outside the sensor {h}x{w} (height x width): x in [{x.min()}, {x.max()}], "
                     f"y in [{y.min()}, {y.max()}]"
                 )
+
+
+def unsorted_note(steps: np.ndarray, back: np.ndarray | None = None) -> str:
+    """How far times whose consecutive differences are ``steps`` go back (``back``: ``steps < 0``), and what to
+    do: "3 of 999 steps go back in time, by at most 4e-06 s; sort the events by t (a stable sort, ...)". A
+    sensor's timestamps can jitter back by a few microseconds (packets of its readout merged out of order);
+    the windows are cut by time, so every reader refuses them rather than cut windows of the wrong events."""
+    back = steps < 0 if back is None else back
+    count = int(np.count_nonzero(back))
+    return (f"{count} of {steps.size} steps go back in time, by at most {float(-steps[back].min()):.3g} s; sort "
+            "the events by t, a stable sort keeping equal times in their order: i = np.argsort(t, kind='stable')")
 
 
 def _off_sensor(x, y, h: int, w: int) -> bool:

@@ -523,7 +523,8 @@ class MvsecData(LazyHdf5):
             i, j = int(idx[drop[0]]), int(idx[drop[0] + 1])
             raise self._err("events", f"not sorted by time: t[{i}] = {float(t[drop[0]])!r} > t[{j}] = "
                                       f"{float(t[drop[0] + 1])!r} "
-                                      f"({drop.size} of {idx.size - 1} sampled steps go back in time)")
+                                      f"({drop.size} of {idx.size - 1} sampled steps go back in time); the "
+                                      "windows are cut by time: sort the rows by t (column 2), a stable sort")
 
     def _check_inds(self, ts: np.ndarray, inds: np.ndarray, frames) -> int | None:
         """The first of ``frames`` whose stored index disagrees with the event times, or None."""

@@ -124,7 +124,8 @@ def test_bad_files_name_the_file_and_key(tmp_path):
         DsecEvents(_write(tmp_path / "off.h5", x, y, t, p, offset=0.5)).open()
     shuffled = t.copy()
     shuffled[300], shuffled[301] = t[301] + 5, t[300]
-    with pytest.raises(DsecFormatError, match=r"events/t: not sorted \(event 301 is earlier than event 300\)"):
+    with pytest.raises(DsecFormatError, match=r"events/t: not sorted \(event 301 is earlier than event 300\); the "
+                                              r"windows are cut by time: sort the events by t"):
         DsecEvents(_write(tmp_path / "order.h5", x, y, shuffled, p)).windows_by_time(0.03)
     wide = DsecEvents(_write(tmp_path / "wide.h5", x + 1000, y, t, p))
     with pytest.raises(DsecFormatError, match="taken to be DSEC's, 480 x 640: give the file's size"):

@@ -533,6 +533,23 @@ def test_npz_missing_field(tmp_path):
         E.load_npz(path)
 
 
+def test_jittered_time_says_how_far_back_and_what_to_do(tmp_path):
+    """A sensor's timestamps a few microseconds out of order (its readout's packets merged out of order) are
+    refused, as any unsorted times, but the message says how many steps go back and how far (jitter, not a file of
+    shuffled rows) and how to sort them; it said only the first pair."""
+    n = 1000
+    t = 1000 + np.arange(n) * 10  # integer microseconds
+    t[[100, 500, 900]] += 13  # 3 us after the next event
+    path = tmp_path / "jitter.npz"
+    np.savez(path, t=t, x=np.zeros(n), y=np.zeros(n), p=np.ones(n))
+    with pytest.raises(EventsError) as info:
+        E.load_npz(path)
+    message = str(info.value)
+    assert message.startswith(f"{path}: timestamps are not sorted: t[100]=0.002013 > t[101]=0.00201 (")
+    assert "3 of 999 steps go back in time, by at most 3e-06 s" in message
+    assert "sort the events by t" in message and "np.argsort(t, kind='stable')" in message
+
+
 def test_npz_bad_data_names_the_file(tmp_path):
     path = tmp_path / "unsorted.npz"
     np.savez(path, t=np.array([3, 1, 2]), x=np.zeros(3), y=np.zeros(3), p=np.ones(3))

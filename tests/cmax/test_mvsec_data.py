@@ -270,7 +270,8 @@ def test_bad_content_is_named(tmp_path):
 
     _edit(path, shuffle)
     with pytest.warns(UserWarning, match="is not the last event before"), \
-            pytest.raises(MvsecFormatError, match=r"davis/left/events: not sorted by time: t\[\d+\] = "):
+            pytest.raises(MvsecFormatError, match=r"davis/left/events: not sorted by time: t\[\d+\] = .*go back "
+                                                  r"in time\); the windows are cut by time: sort the rows by t"):
         MvsecData(path).frame_windows(1)
     # a missing time key is named when it is needed
     _edit(path, lambda f: f.__delitem__("davis/left/image_raw_ts"))
