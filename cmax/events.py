@@ -252,7 +252,8 @@ def check_window(events: Events, t0_s: float, t1_s: float, sensor_size: tuple[in
         h, w = int(sensor_size[0]), int(sensor_size[1])
         if _off_sensor(events.x, events.y, h, w):
             raise EventsError(f"event coordinates x in [{events.x.min()}, {events.x.max()}], y in [{events.y.min()}, "
-                              f"{events.y.max()}] lie outside the solver's {h}x{w} sensor")
+                              f"{events.y.max()}] lie outside the solver's {h}x{w} sensor"
+                              f"{_swapped_size_hint(events.x, events.y, h, w)}")
 
 
 def normalised_time(t_s: np.ndarray, t0_s: float, t1_s: float) -> np.ndarray:
@@ -300,7 +301,7 @@ def _validate(x, y, t, p, sensor_size) -> None:
             if _off_sensor(x, y, h, w):
                 raise EventsError(
                     f"coordinates outside the sensor {h}x{w} (height x width): x in [{x.min()}, {x.max()}], "
-                    f"y in [{y.min()}, {y.max()}]"
+                    f"y in [{y.min()}, {y.max()}]{_swapped_size_hint(x, y, h, w)}"
                 )
 
 
@@ -319,6 +320,15 @@ def _off_sensor(x, y, h: int, w: int) -> bool:
     """Whether any coordinate lies off an h x w sensor. Coordinates are pixel centres: a rectified event
     may lie up to half a pixel outside."""
     return bool(x.min() < -0.5 or x.max() > w - 0.5 or y.min() < -0.5 or y.max() > h - 0.5)
+
+
+def _swapped_size_hint(x, y, h: int, w: int) -> str:
+    """Where coordinates off an ``h`` x ``w`` sensor lie on a ``w`` x ``h`` one: a hint that the size was given as
+    (width, height) (a DAVIS 346's (346, 260) for its (260, 346)), else ``""``."""
+    if h == w or _off_sensor(x, y, w, h):
+        return ""
+    return (f"; they fit a {w}x{h} sensor: a sensor size is (height, width), rows first: was it given as (width, "
+            f"height)? (sensor_size=({w}, {h}); cmax solve --sensor-size {w} {h})")
 
 
 def _convert_polarity(p) -> np.ndarray:

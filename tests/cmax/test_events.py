@@ -456,6 +456,29 @@ def test_coordinates_outside_sensor(field, value):
     assert len(E.from_arrays(ok["x"], ok["y"], t, p, sensor_size=(20, 30))) == 10
 
 
+def test_sensor_size_given_as_width_height_is_named(tmp_path):
+    """Coordinates off the (H, W) given that fit (W, H): the message says the size looks transposed and what to
+    give (a DAVIS 346's (346, 260) stated for its (260, 346): only the numbers were shown)."""
+    x, y, t, p = _arrays()  # x in [0, 30), y in [0, 20)
+    with pytest.raises(EventsError, match=r"outside the sensor 30x20 .*; they fit a 20x30 sensor: a sensor size is "
+                                          r"\(height, width\), rows first: was it given as \(width, height\)\? "
+                                          r"\(sensor_size=\(20, 30\); cmax solve --sensor-size 20 30\)"):
+        E.from_arrays(x, y, t, p, sensor_size=(30, 20))
+    path = tmp_path / "wh.npz"  # (an .npz's own sensor_size entry alike, the file named)
+    np.savez(path, t=np.arange(10), x=x, y=y, p=p, sensor_size=np.array([30, 20]))
+    with pytest.raises(EventsError, match=r"wh\.npz: coordinates outside .*was it given as \(width, height\)"):
+        E.load_npz(path)
+    # the solvers' own size, for events without one
+    events = E.from_arrays(x, y, t, p)
+    with pytest.raises(EventsError, match=r"outside the solver's 30x20 sensor; they fit a 20x30 sensor"):
+        E.check_window(events, 0.0, 1.0, (30, 20))
+    # coordinates that fit neither way: no such hint
+    x[0] = 35.0
+    with pytest.raises(EventsError, match=r"outside the sensor 30x20") as info:
+        E.from_arrays(x, y, t, p, sensor_size=(30, 20))
+    assert "they fit" not in str(info.value)
+
+
 def test_bad_sensor_size():
     x, y, t, p = _arrays()
     for bad in ((0, 30), (60, 80, 3), (60.7, 80.2), ("a", 3), 5):  # the last three were truncated before
