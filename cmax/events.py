@@ -39,6 +39,7 @@ __all__ = [
     "from_mvsec",
     "from_structured",
     "event_file_time_dtype",
+    "implausible_rate",
     "implausible_time",
     "is_event_text",
     "load_event_file",
@@ -466,6 +467,46 @@ def implausible_time(values, unit: str) -> str | None:
         return None
     _, reach, u, there = found
     return reach if u is None else f"{reach}; {there}"
+
+
+#: A whole input's mean event rate (events/s) above which its times are taken to be in a coarser unit than they were
+#: read in (seconds read as microseconds: a 0.1 s recording in 1e-7 s); the fastest event cameras peak near 1e9
+MAX_EVENT_RATE = 1e10
+#: ... and below which, over more than :data:`LONG_SPAN_S` seconds, in a finer one (microseconds stored as floats
+#: and read as seconds: a 0.1 s recording of a million events spans 28 hours, at 10 events/s; a camera's own
+#: noise gives more)
+MIN_EVENT_RATE = 100.0
+LONG_SPAN_S = 1e4
+_RATE_MIN_EVENTS = 1000  # (fewer: no rule)
+
+
+def _rate_problem(n: int, span_s: float) -> str | None:
+    rate = (n - 1) / span_s
+    if rate > MAX_EVENT_RATE:
+        return f"more than any event camera records (over {MAX_EVENT_RATE:.0e})"
+    if span_s > LONG_SPAN_S and rate < MIN_EVENT_RATE:
+        return f"far fewer than any event camera records over {span_s / 3600:.3g} hours"
+    return None
+
+
+def implausible_rate(num_events: int, first_s: float, last_s: float, unit: str = "s") -> str | None:
+    """Where ``num_events`` events (at least 1,000) from ``first_s`` to ``last_s`` (seconds, the times having been
+    read in ``unit``) come at a mean rate no event camera gives (above :data:`MAX_EVENT_RATE` events/s, or below
+    :data:`MIN_EVENT_RATE` over more than :data:`LONG_SPAN_S` s): what they span and the units they would fit
+    ("46,372 events span 6e+04 s read as s, 0.773 events/s: far fewer than ...; as ms they span 60 s, ..."),
+    else None. Times in a unit other than the one they were read in are otherwise unseen: every window's flow
+    is then off by the units' ratio (a million, read as seconds for microseconds), and solved as ok."""
+    n, span = int(num_events), float(last_s) - float(first_s)
+    if n < _RATE_MIN_EVENTS or not (np.isfinite(span) and span > 0) or unit not in TIME_UNITS:
+        return None
+    problem = _rate_problem(n, span)
+    if problem is None:
+        return None
+    raw = span / TIME_UNITS[unit]  # (the span in the unit read)
+    fits = [f"as {u} they span {raw * f:.3g} s" for u, f in TIME_UNITS.items()
+            if u != unit and _rate_problem(n, raw * f) is None]
+    return (f"{n:,} events span {span:.3g} s read as {unit}, {(n - 1) / span:.3g} events/s: {problem}"
+            + (f"; {', '.join(fits)}" if fits else ""))
 
 
 def _check_guessed_unit(t: np.ndarray, unit: str) -> None:

@@ -98,6 +98,7 @@ from cmax.events import (
     EventsError,
     default_time_unit,
     event_file_time_dtype,
+    implausible_rate,
     is_event_text,
     load_event_file,
 )
@@ -992,6 +993,31 @@ def _open_input(args):
                    f"got {str(path)!r}")
 
 
+def _time_unit_note(args, source, input_attrs: dict) -> str | None:
+    """A note where the input's events come at a mean rate no event camera gives, read in the unit they were
+    (:func:`cmax.events.implausible_rate`: float microseconds read as seconds, seconds given --time-unit us), else
+    None. Unseen, every window's flow was off by the units' ratio (a million) and solved as ok."""
+    n = source.num_events
+    if n < 2:
+        return None
+    try:
+        first, last = float(source.events(0, 1).t[0]), float(source.events(n - 1, n).t[0])
+    except (EventsError, ValueError, OSError):  # (an invalid first or last row: its window is flagged)
+        return None
+    fmt = input_attrs.get("input_format")
+    if fmt in ("npz", "txt"):
+        unit = args.time_unit or default_time_unit(event_file_time_dtype(args.events))
+        todo = (f"t was read as {unit}, as --time-unit said: give the unit it is in" if args.time_unit else
+                f"t was read as {unit} (the default for {'integers' if unit == 'us' else 'floating-point times'}): "
+                "give its unit with --time-unit")
+    elif fmt == "mvsec":
+        unit, todo = "s", "an MVSEC file holds seconds (davis/<camera>/events column 2): convert its times"
+    else:
+        unit, todo = "us", "a DSEC file's t and t_offset are microseconds: convert them"
+    found = implausible_rate(n, first, last, unit or "s")
+    return None if found is None else f"the events' times: {found}; check their unit: {todo}"
+
+
 def _open_dsec(args, path: Path):
     """(source, windows, input attrs, note) for a DSEC ``events.h5`` (:mod:`cmax.dsec`)."""
     from cmax.dsec import DSEC_SENSOR_SIZE, DsecEvents
@@ -1089,6 +1115,9 @@ def _run_solve(args) -> int:
     source, windows, input_attrs, note = _open_input(args)
     if note:
         print(f"cmax: note: {note}", file=sys.stderr)
+    rate_note = _time_unit_note(args, source, input_attrs)
+    if rate_note:
+        print(f"cmax: note: {rate_note}", file=sys.stderr)
     if len(windows) == 0:
         raise CliError(f"{args.events}: no window to solve ({source.num_events} events"
                        + (f", fewer than --window-events {args.window_events})" if args.window_events else ")"))

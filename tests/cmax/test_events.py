@@ -573,6 +573,20 @@ def test_jittered_time_says_how_far_back_and_what_to_do(tmp_path):
     assert "sort the events by t" in message and "np.argsort(t, kind='stable')" in message
 
 
+def test_implausible_rate():
+    """The rule of the event rate: a mean rate no event camera gives (over 1e10 events/s, or under 100 over more
+    than 1e4 s) is named with the units the times fit; ordinary rates, few events or no span are not judged."""
+    assert E.implausible_rate(1_000_000, 0.0, 10.0) is None  # 1e5 events/s
+    assert E.implausible_rate(100_000, 1.5e9, 1.5e9 + 7200) is None  # 13.9 events/s, but over 2 hours only
+    assert E.implausible_rate(999, 0.0, 1e-9) is None and E.implausible_rate(5000, 3.0, 3.0) is None
+    note = E.implausible_rate(1_000_001, 0.0, 1e6, "s")  # a microsecond clock read as seconds
+    assert note.startswith("1,000,001 events span 1e+06 s read as s, 1 events/s: far fewer than any event camera")
+    assert "as ms they span 1e+03 s, as us they span 1 s, as ns they span 0.001 s" in note
+    note = E.implausible_rate(1_000_001, 0.0, 1e-5, "us")  # seconds read as microseconds
+    assert "1e+11 events/s: more than any event camera records" in note and note.endswith("as s they span 10 s, "
+                                                                                         "as ms they span 0.01 s")
+
+
 def test_npz_bad_data_names_the_file(tmp_path):
     path = tmp_path / "unsorted.npz"
     np.savez(path, t=np.array([3, 1, 2]), x=np.zeros(3), y=np.zeros(3), p=np.ones(3))

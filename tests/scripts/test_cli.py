@@ -674,6 +674,33 @@ def test_a_time_unit_the_file_is_read_in_anyway_is_no_other_setting(tmp_path, ca
     assert rc == 2 and "made with other windows or settings" in err and "time_unit" in err, err
 
 
+def test_times_in_another_unit_than_read_are_noted_by_the_event_rate(tmp_path, capsys):
+    """Times read in a unit they are not in are seen by the events' mean rate, and noted with the units they would
+    fit: float microseconds read as seconds (3000 events over 25 hours: every window's flow a million times too
+    slow, solved as ok, unsaid), float seconds given --time-unit us (3000 events in 90 ns). The file read in its
+    own unit gets no such note."""
+    x, y, t, p = _moving_events()
+    size = np.array([H, W])
+    float_us = tmp_path / "float_us.npz"
+    np.savez(float_us, t=t * 1e6, x=x, y=y, p=p, sensor_size=size)
+    rc, _, err = _run(capsys, float_us, "--out", tmp_path / "a.h5", "--window-events", "1000")
+    assert rc == 0, err
+    assert ("cmax: note: the events' times: 3,000 events span 8.99e+04 s read as s, 0.0333 events/s: far fewer than "
+            "any event camera records over 25 hours; as ms they span 89.9 s, as us they span 0.0899 s, as ns they "
+            "span 8.99e-05 s; check their unit: t was read as s (the default for floating-point times): give its unit "
+            "with --time-unit") in err, err
+    rc, _, err = _run(capsys, float_us, "--out", tmp_path / "b.h5", "--window-events", "1000", "--time-unit", "us")
+    assert rc == 0 and "the events' times" not in err, err
+    seconds = tmp_path / "seconds.npz"
+    np.savez(seconds, t=t, x=x, y=y, p=p, sensor_size=size)
+    rc, _, err = _run(capsys, seconds, "--out", tmp_path / "c.h5", "--window-events", "1000", "--time-unit", "us")
+    assert rc == 0, err
+    assert "more than any event camera records (over 1e+10); as s they span 0.0899 s" in err, err
+    assert "t was read as us, as --time-unit said: give the unit it is in" in err, err
+    rc, _, err = _run(capsys, seconds, "--out", tmp_path / "d.h5", "--window-events", "1000")
+    assert rc == 0 and "the events' times" not in err, err
+
+
 def test_npz_time_dtype_reads_the_header(tmp_path):
     for dtype in (np.int64, np.uint32, np.float64, np.float32):
         path = tmp_path / f"{np.dtype(dtype).name}.npz"
