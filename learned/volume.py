@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from cmax.events import Events, EventsError, time_resolution_rule
+from cmax.events import Events, EventsError, EventValuesError, time_resolution_rule, unsorted_note
 
 from ._checks import nonfinite_names
 from .ops import _as_offsets
@@ -54,6 +54,29 @@ def _check(x, y, t, p, num_bins, height, width):
     if bad:
         raise EventsError(f"{', '.join(bad)} hold(s) NaN/inf")
     _check_time_resolution("t", t)
+
+
+def _check_sorted(t64: Tensor, offs: Tensor) -> None:
+    """:class:`cmax.events.EventValuesError` where a sample's times go back (steps from one sample's last event to
+    the next's first are none of its own). Its default bounds t_0, t_N are its first and last events' times: the
+    events of an unsorted sample outside them were dropped, without a word (as were a bin's worth of those of a
+    sensor's few-microsecond jitter)."""
+    n = t64.shape[0]
+    if n < 2:
+        return
+    steps = torch.diff(t64)
+    back = steps < 0
+    starts = offs[1:-1]
+    starts = starts[(starts > 0) & (starts < n)]
+    if starts.numel():
+        back[(starts - 1).to(back.device)] = False
+    if not bool(back.any()):
+        return
+    k = int(torch.nonzero(back)[0, 0])
+    sample = int(torch.searchsorted(offs, torch.tensor([k], dtype=offs.dtype), right=True)[0]) - 1
+    steps_np, back_np = steps.cpu().numpy(), back.cpu().numpy()
+    raise EventValuesError(f"t: sample {sample}'s times are not sorted: t[{k}]={float(t64[k])!r} > "
+                           f"t[{k + 1}]={float(t64[k + 1])!r} ({unsorted_note(steps_np, back_np)})")
 
 
 def _check_time_resolution(name: str, t) -> None:
@@ -106,7 +129,7 @@ def batched_event_volume(x: Tensor, y: Tensor, t: Tensor, p: Tensor, offsets: Te
 
     Raises:
         EventsError: a zero-duration window with more than one event, bad sizes, NaN/inf coordinates,
-            times or bounds.
+            times or bounds, times that go back within a sample (:class:`cmax.events.EventValuesError`).
     """
     _check(x, y, t, p, num_bins, height, width)
     if not (isinstance(accumulate_dtype, torch.dtype) and accumulate_dtype.is_floating_point):
@@ -127,6 +150,7 @@ def batched_event_volume(x: Tensor, y: Tensor, t: Tensor, p: Tensor, offsets: Te
         return out.to(torch.float32).view(num, channels, h, w)
     counts = torch.diff(offs)
     t64 = t.to(torch.float64)
+    _check_sorted(t64, offs)
     nonempty = counts > 0
     first = offs[:-1].clamp(max=max(n - 1, 0))
     last = (offs[1:] - 1).clamp(min=0)

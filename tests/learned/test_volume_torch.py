@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from cmax.events import EventsError, from_arrays
+from cmax.events import EventsError, EventValuesError, from_arrays
 from cmax.volume import event_volume as cmax_volume
 from learned.volume import batched_event_volume, event_volume, event_volume_from_events
 from tests import naive
@@ -135,6 +135,25 @@ def test_bad_input():
             event_volume(*arrays.values(), 4, H, W)
     with pytest.raises(EventsError, match="window bounds must be finite"):
         event_volume(x, y, t, p, 4, H, W, t0_s=float(t[0]), t1_s=float("inf"))
+
+
+def test_times_that_go_back_within_a_sample_are_refused():
+    """A sample's default bounds are its first and last events' times: unsorted, the events outside them were
+    dropped without a word (4 events made a volume of weight 2). Now refused, naming the sample and how far the
+    times go back; samples' times going back from one to the next are no such step."""
+    x, y, p = torch.tensor([1.0, 2.0, 3.0, 4.0]), torch.ones(4), torch.ones(4, dtype=torch.int64)
+    t = torch.tensor([0.1, 0.3, 0.0, 0.2], dtype=torch.float64)
+    with pytest.raises(EventValuesError, match=r"t: sample 0's times are not sorted: t\[1\]=0\.3 > t\[2\]=0\.0 "
+                                               r"\(1 of 3 steps go back in time, by at most 0\.3 s; sort the events"):
+        event_volume(x, y, t, p, 3, H, W)
+    # two sorted samples, the second starting before the first ends, and an empty one between them: accepted
+    sorted_t = torch.tensor([0.2, 0.3, 0.0, 0.1], dtype=torch.float64)
+    got = batched_event_volume(x, y, sorted_t, p, [0, 2, 2, 4], 3, H, W)
+    assert float(got.sum()) == pytest.approx(4.0)
+    jitter = sorted_t.clone()
+    jitter[3] = -1e-6  # (1 us before the sample's first event)
+    with pytest.raises(EventValuesError, match=r"sample 2's times are not sorted: t\[2\]=0\.0 > t\[3\]=-1e-06"):
+        batched_event_volume(x, y, jitter, p, [0, 2, 2, 4], 3, H, W)
 
 
 def test_polarity_encodings_agree_with_cmax():
