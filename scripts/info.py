@@ -63,7 +63,7 @@ def _is_calib_txt(path: Path) -> bool:
 def _event_file(path: Path, time_unit: str | None = None) -> dict:
     import re
 
-    from cmax.events import EventsError, is_event_text, load_event_file
+    from cmax.events import EventsError, default_time_unit, event_file_time_dtype, is_event_text, load_event_file
 
     try:
         ev = load_event_file(path, time_unit=time_unit)
@@ -83,7 +83,19 @@ def _event_file(path: Path, time_unit: str | None = None) -> dict:
     if n:
         out.update(first_s=float(ev.t[0]), last_s=float(ev.t[-1]), positive_fraction=float(np.mean(ev.p > 0)),
                    max_x=float(ev.x.max()), max_y=float(ev.y.max()))
+    out["warnings"] = _rate_warning("t", n, out.get("first_s"), out.get("last_s"),
+                                    time_unit or default_time_unit(event_file_time_dtype(path)) or "s",
+                                    "give their unit with --time-unit (cmax solve notes it too)")
     return out
+
+
+def _rate_warning(key: str, n: int, first_s, last_s, unit: str, todo: str) -> list[str]:
+    """``["KEY: N events span ...: TODO"]`` where the events come at a mean rate no event camera gives read in
+    ``unit`` (:func:`cmax.events.implausible_rate`, the note of ``cmax solve``), else ``[]``."""
+    from cmax.events import implausible_rate
+
+    found = None if first_s is None else implausible_rate(n, first_s, last_s, unit)
+    return [] if found is None else [f"{key}: {found}: are the times in another unit? {todo}"]
 
 
 def _dsec_events(path: Path) -> dict:
@@ -197,10 +209,16 @@ def _mvsec_data(path: Path, f: h5py.File) -> dict:
         if ev.ndim != 2 or ev.shape[1] != 4:
             raise InfoError(f"{path}: davis/{cam}/events: must have shape (N, 4) [x, y, t, p], got {ev.shape}")
         entry = {"events": int(ev.shape[0])}
+        if ev.dtype.kind != "f":  # (cmax.mvsec.MvsecData's rule: integer times are whole seconds)
+            warnings.append(f"davis/{cam}/events: stored as {ev.dtype}, not floating point: the format's are float64 "
+                            "(its times in seconds) (cmax solve refuses this file)")
         if ev.shape[0]:
             entry.update(first_s=float(ev[0, 2]), last_s=float(ev[-1, 2]))
-            warnings += [f"{w} (cmax solve refuses this file)"
-                         for w in _seconds_warning(f"davis/{cam}/events", (entry["first_s"], entry["last_s"]))]
+            seconds = _seconds_warning(f"davis/{cam}/events", (entry["first_s"], entry["last_s"]))
+            warnings += [f"{w} (cmax solve refuses this file)" for w in seconds]
+            if not seconds:
+                warnings += _rate_warning(f"davis/{cam}/events", entry["events"], entry["first_s"], entry["last_s"],
+                                          "s", "MVSEC files hold seconds (cmax solve notes it too)")
         if isinstance(group.get("image_raw"), h5py.Dataset):
             img = _shaped(path, group["image_raw"], 3, "(M, H, W)")
             entry["sensor_size"] = [int(v) for v in img.shape[1:3]]
@@ -589,7 +607,7 @@ def format_info(facts: dict) -> list[str]:
         if facts["events"]:
             lines.append(f"  {100 * facts['positive_fraction']:.1f} % positive; largest x {facts['max_x']:g}, "
                          f"y {facts['max_y']:g}")
-        return lines
+        return lines + [f"  warning: {w}" for w in facts.get("warnings", [])]
     if kind == "dsec_events":
         whose = "the file's sensor_size attribute" if facts["sensor_size_stored"] else "DSEC's: the file holds none"
         return [f"{path}: DSEC event file", f"  {_count(facts['events'], 'event')}{_seconds(facts)} (t_offset "

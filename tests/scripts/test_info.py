@@ -412,6 +412,38 @@ def test_mvsec_times_in_microseconds_are_warned_of(tmp_path, capsys):
     assert rc == 0 and json.loads(out)["warnings"] == []
 
 
+def test_times_in_another_unit_and_integer_mvsec_events_are_warned_of(tmp_path, capsys):
+    """What cmax solve notes or refuses, info described without a word: an event file's times at a mean rate no
+    event camera gives in the unit they are read in (float microseconds read as seconds), as an MVSEC file's
+    (microseconds from 0 stored as its seconds), and an MVSEC file's integer events (solve: "must be floating
+    point"; info showed 0 s of events). Warning lines now say so; the file read in its unit gets none."""
+    n = 2000
+    t_us = np.arange(n) * 50.0  # 0.1 s at 20,000 events/s, in microseconds
+    npz = tmp_path / "float_us.npz"
+    np.savez(npz, t=t_us, x=np.arange(n) % 8, y=np.zeros(n), p=np.ones(n), sensor_size=np.array([4, 8]))
+    rc, out, err = cli(capsys, npz)
+    assert rc == 0, err
+    assert ("  warning: t: 2,000 events span 1e+05 s read as s, 0.02 events/s: far fewer than any event camera records "
+            "over 27.8 hours; as ms they span 100 s, as us they span 0.0999 s, as ns they span 0.0001 s: are the times "
+            "in another unit? give their unit with --time-unit (cmax solve notes it too)") in out.splitlines(), out
+    rc, out, err = cli(capsys, "--time-unit", "us", npz)
+    assert rc == 0 and "warning" not in out, out
+    rc, out, err = cli(capsys, "--json", "--time-unit", "us", npz)
+    assert rc == 0 and json.loads(out)["warnings"] == []
+    data = tmp_path / "us_data.hdf5"
+    rows = np.stack([np.arange(n) % 8, np.zeros(n), t_us, np.ones(n)], axis=1)
+    with h5py.File(data, "w") as f:
+        f["davis/left/events"] = rows
+        f["davis/right/events"] = rows.astype(np.int16)
+    rc, out, err = cli(capsys, data)
+    assert rc == 0, err
+    lines = out.splitlines()
+    assert any(line.startswith("  warning: davis/left/events: 2,000 events span 1e+05 s read as s") and
+               line.endswith("MVSEC files hold seconds (cmax solve notes it too)") for line in lines), out
+    assert ("  warning: davis/right/events: stored as int16, not floating point: the format's are float64 (its times "
+            "in seconds) (cmax solve refuses this file)") in lines, out
+
+
 def test_an_npz_of_epoch_nanoseconds_names_the_option_of_info_and_takes_it(tmp_path, capsys):
     """The refusal of epoch nanoseconds read as microseconds named `cmax solve --time-unit`, an option info did
     not have: info now has --time-unit (solve's choices) and its hint names it."""
