@@ -75,7 +75,7 @@ from tqdm import tqdm
 
 from . import interrupts
 from .atomic import atomic_path, free_bytes, read_only, refuse_read_only, sweep_once, write_text_atomic
-from .events import Events, EventsError, EventValuesError
+from .events import Events, EventsError, EventValuesError, _time_bound
 from .locks import exclusive_lock
 from .result_file import ResultFileError, ResultWriter, WindowRecord, read_result, to_jsonable
 
@@ -514,18 +514,40 @@ class RunReport:
 
 
 def as_windows(windows) -> list[Window]:
-    """:class:`Window` objects of ``windows`` (Window objects or ``(t0_s, t1_s, e0, e1)`` tuples; DriverError
-    naming a bad one)."""
+    """:class:`Window` objects of ``windows`` (Window objects or ``(t0_s, t1_s, e0, e1)`` tuples, such as the rows
+    of an (M, 4) array; DriverError naming a bad one): times real numbers, held to the readers' rule for times
+    narrower than float64 (:func:`cmax.events._time_bound`: the rows of a float32 array at 1.5e9 s are 128 s
+    apart, refused; a microsecond's rounding warned of), indices whole numbers (2.5 was truncated to 2)."""
     out = []
     for i, w in enumerate(windows):
-        if not isinstance(w, Window):
+        if isinstance(w, Window):
+            t0, t1, e0, e1 = w.t0_s, w.t1_s, w.e0, w.e1
+        else:
             try:
                 t0, t1, e0, e1 = w
             except (TypeError, ValueError) as exc:
                 raise DriverError(f"window {i}: expected Window or (t0_s, t1_s, e0, e1), got {w!r}") from exc
-            w = Window(float(t0), float(t1), int(e0), int(e1))
+        try:
+            times = [_time_bound(v, name) for v, name in ((t0, "t0_s"), (t1, "t1_s"))]
+        except (TypeError, EventsError) as exc:
+            raise DriverError(f"window {i}: {exc}") from None
+        w = Window(times[0], times[1], _window_index(e0, i, "e0"), _window_index(e1, i, "e1"))
         out.append(w)
     return out
+
+
+def _window_index(value, i: int, name: str) -> int:
+    """An event index ``e0`` / ``e1`` of window ``i`` as an int: an integer, or a float of a whole number (a row
+    of a float array of windows); anything else a DriverError naming the window."""
+    if isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_)):
+        return int(value)
+    kind = np.asarray(value).dtype.kind if np.ndim(value) == 0 else ""
+    if kind == "f" and np.isfinite(value) and float(value) == round(float(value)):
+        if np.asarray(value).dtype.itemsize < 8 and abs(float(value)) > 2 ** 24:  # (float32 rounds indices there)
+            raise DriverError(f"window {i}: {name} = {float(value):.0f} is {np.asarray(value).dtype}, which holds no "
+                              "index above 2**24 exactly: give the indices as integers (or float64)")
+        return int(value)
+    raise DriverError(f"window {i}: {name} must be a whole number of events, got {value!r}")
 
 
 def _with_run_settings(attrs: dict, min_events: int, min_window_events: int) -> dict:

@@ -915,3 +915,27 @@ def test_warm_start_chains_pass_the_previous_window_and_do_not_depend_on_jobs_or
     _assert_same_files(tmp_path / "a.h5", out)
     run_windows(_Chained(3), source, windows, tmp_path / "c.h5", jobs=3 - jobs, progress=False)
     _assert_same_files(tmp_path / "a.h5", tmp_path / "c.h5")
+
+
+def test_windows_of_an_array_are_held_to_the_time_rule_and_whole_indices():
+    """Windows given as the rows of an (M, 4) array: float64 rows (whole-number indices) and int32 / uint64
+    indices are taken as they are; float32 rows at an absolute clock (128 s apart at 1.5e9 s) were taken as
+    rounded without a word, and a fractional index truncated: both are now a DriverError naming the window."""
+    from cmax.driver import as_windows
+
+    rows = np.array([(1.5e9, 1.5e9 + 0.03, 0, 10), (1.5e9 + 0.03, 1.5e9 + 0.06, 10, 25)])
+    assert as_windows(rows) == [Window(1.5e9, 1.5e9 + 0.03, 0, 10), Window(1.5e9 + 0.03, 1.5e9 + 0.06, 10, 25)]
+    assert as_windows([(0.0, 0.03, np.int32(3), np.uint64(7))]) == [Window(0.0, 0.03, 3, 7)]
+    assert all(type(w.e0) is int and type(w.t0_s) is float for w in as_windows(rows))
+    with pytest.raises(DriverError, match=r"window 0: t0_s = 1500000000.0 is float32, whose values are 128 s apart"):
+        as_windows(rows.astype(np.float32))
+    with pytest.warns(UserWarning, match=r"t1_s = .* is float32, whose values are 6.1e-05 s apart"):
+        assert as_windows(np.array([(4.0, 1000.5, 0, 10)], np.float32))[0].t1_s == 1000.5  # (t0: 4.8e-07 s apart)
+    for bad, message in (((0.0, 0.03, 0, 2.5), "e1 must be a whole number of events, got 2.5"),
+                         ((0.0, 0.03, True, 4), "e0 must be a whole number of events, got True"),
+                         (("0", 0.03, 0, 4), "t0_s must be a real number, got '0' (str)"),
+                         ((0.0, 0.03, 0.0, np.float32(2 ** 25)), "e1 = 33554432 is float32, which holds no index")):
+        with pytest.raises(DriverError, match=re.escape(f"window 1: {message}")):
+            as_windows([(0.0, 0.03, 0, 1), bad])
+    with pytest.raises(DriverError, match=r"window 0: t1_s = .* is float32"):  # (Window objects alike)
+        as_windows([Window(0.0, np.float32(1.5e9), 0, 4)])
