@@ -285,8 +285,12 @@ def _validate(x, y, t, p, sensor_size) -> None:
             raise EventsError(f"fields have different lengths: x has {n}, {name} has {arr.shape[0]}")
     for name in ("x", "y", "t"):
         if not np.all(np.isfinite(arrays[name])):
-            bad = int(np.count_nonzero(~np.isfinite(arrays[name])))
-            raise EventValuesError(f"field {name!r} holds {bad} NaN/inf value(s)")
+            bad = ~np.isfinite(arrays[name])
+            first = int(np.argmax(bad))
+            raise EventValuesError(f"field {name!r} holds {int(np.count_nonzero(bad))} NaN/inf value(s), the first "
+                                   f"at index {first} of these {n} events ({name}[{first}] = "
+                                   f"{float(arrays[name][first])}): drop those events (keep = np.isfinite({name})) "
+                                   "or mend them")
     if n and not np.all((p == 1) | (p == -1)):
         raise EventValuesError("polarity must be -1 or +1 after conversion")
     if n and n > 1:

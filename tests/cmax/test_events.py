@@ -424,6 +424,11 @@ def test_non_finite_values(field, value):
     arrays[field][-1] = value
     with pytest.raises(EventsError, match=f"'{field}' holds 1 NaN/inf"):
         E.from_arrays(arrays["x"], arrays["y"], arrays["t"], p)
+    # the message says where the first one is and what to do (an .npz's were refused naming neither)
+    with pytest.raises(EventsError, match=re.escape(
+            f"field '{field}' holds 1 NaN/inf value(s), the first at index 9 of these 10 events ({field}[9] = "
+            f"{float(value)}): drop those events (keep = np.isfinite({field})) or mend them")):
+        E.from_arrays(arrays["x"], arrays["y"], arrays["t"], p)
 
 
 @pytest.mark.parametrize("value", [np.nan, np.inf])

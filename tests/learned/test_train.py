@@ -620,7 +620,8 @@ def test_a_bad_event_found_as_its_window_is_read_stops_the_run_naming_it(straigh
     assert type(caught.value).__name__ == "TrainingDataError" and isinstance(caught.value, TrainingError)
     assert "Traceback" not in message and "\n" not in message
     step = int(re.match(r"step (\d+): the training data: ", message).group(1))
-    assert re.search(r"bad_data.hdf5: davis/left/events: rows \[\d+, \d+\): field 't' holds 1 NaN/inf value\(s\) "
+    assert re.search(r"bad_data.hdf5: davis/left/events: rows \[\d+, \d+\): field 't' holds 1 NaN/inf value\(s\), "
+                     r"the first at index \d+ of these \d+ events \(t\[\d+\] = nan\): drop those events .* "
                      r"\(samples \[\d+, \d+\] of epoch 0\); stopped, the last good checkpoint is kept \(", message)
     assert (f"{run / 'checkpoint.pt'}, step {step - 1})" in message if step > 1
             else message.endswith("(none written yet)"))
