@@ -45,6 +45,7 @@ __all__ = [
     "load_event_file",
     "load_npz",
     "load_txt",
+    "mvsec_shape_hint",
     "npz_time_dtype",
     "time_resolution_rule",
     "time_windows",
@@ -602,13 +603,24 @@ def _whole_size(size) -> tuple[int, int] | None:
         return None
 
 
+def mvsec_shape_hint(shape) -> str:
+    """``" (transposed: ...)"`` where ``shape`` is that of MVSEC's (N, 4) events stored as (4, N) (one row per
+    field, N other than 4), else ``""``: for the errors that refuse the shape."""
+    shape = tuple(shape)
+    if len(shape) == 2 and shape[0] == 4 and shape[1] != 4:
+        return f" (transposed: one row per field x, y, t, p; store its transpose, shape ({shape[1]}, 4))"
+    return ""
+
+
 def from_mvsec(array, sensor_size: tuple[int, int] | None = (260, 346)) -> Events:
     """Events from MVSEC's (N, 4) float64 layout: columns x, y, t [s], p in {-1, +1}. Times that read as
     seconds would lie beyond :data:`MAX_GUESSED_TIME_S` (epoch microseconds, say) are refused, as the MVSEC
     reader refuses them, naming the unit they fit."""
     a = np.asarray(array)
     if a.ndim != 2 or a.shape[1] != 4:
-        raise EventsError(f"MVSEC events must have shape (N, 4) [x, y, t, p], got {a.shape}")
+        hint = (" (a structured array: read it with from_structured)" if a.dtype.names is not None
+                else mvsec_shape_hint(a.shape))
+        raise EventsError(f"MVSEC events must have shape (N, 4) [x, y, t, p], got {a.shape}{hint}")
     if a.dtype.kind in "iuf":
         # (time_unit "s" is the layout's, so from_arrays makes no guess to check: epoch microseconds were taken as
         # seconds, 50 million years after 1970, every window a million times too long)

@@ -43,6 +43,7 @@ from .events import (
     float_time_step,
     from_mvsec,
     implausible_time,
+    mvsec_shape_hint,
     time_resolution_rule,
 )
 
@@ -229,7 +230,8 @@ class MvsecData(LazyHdf5):
             if not isinstance(ev, h5py.Dataset):
                 raise self._err("events", f"missing key (group has {sorted(group.keys())}){_kind_hint(f)}")
             if ev.ndim != 2 or ev.shape[1] != 4:
-                raise self._err("events", f"must have shape (N, 4) [x, y, t, p], got {ev.shape}")
+                raise self._err("events", f"must have shape (N, 4) [x, y, t, p], got {ev.shape}"
+                                          f"{mvsec_shape_hint(ev.shape)}")
             if ev.dtype.kind != "f":
                 raise self._err("events", f"must be floating point (float64), got {ev.dtype}")
             if ev.shape[0] > 0:
@@ -549,7 +551,8 @@ def _check_camera_arrays(name: str, cam: dict):
         raise MvsecFormatError(f"camera {name!r}: 'events' is required")
     ev = np.asarray(cam["events"])
     if ev.ndim != 2 or ev.shape[1] != 4:
-        raise MvsecFormatError(f"camera {name!r}: events must have shape (N, 4) [x, y, t, p], got {ev.shape}")
+        raise MvsecFormatError(f"camera {name!r}: events must have shape (N, 4) [x, y, t, p], got {ev.shape}"
+                               f"{mvsec_shape_hint(ev.shape)}")
     if ev.dtype.kind not in "fiu":
         raise MvsecFormatError(f"camera {name!r}: events must be numeric, got {ev.dtype}")
     ev = ev.astype(np.float64)

@@ -200,6 +200,8 @@ def _seconds_warning(key: str, ends) -> list[str]:
 
 
 def _mvsec_data(path: Path, f: h5py.File) -> dict:
+    from cmax.events import mvsec_shape_hint
+
     cams, warnings = {}, []
     for cam in ("left", "right"):
         group = f.get(f"davis/{cam}")
@@ -207,7 +209,8 @@ def _mvsec_data(path: Path, f: h5py.File) -> dict:
             continue
         ev = group["events"]
         if ev.ndim != 2 or ev.shape[1] != 4:
-            raise InfoError(f"{path}: davis/{cam}/events: must have shape (N, 4) [x, y, t, p], got {ev.shape}")
+            raise InfoError(f"{path}: davis/{cam}/events: must have shape (N, 4) [x, y, t, p], got {ev.shape}"
+                            f"{mvsec_shape_hint(ev.shape)}")
         entry = {"events": int(ev.shape[0])}
         if ev.dtype.kind != "f":  # (cmax.mvsec.MvsecData's rule: integer times are whole seconds)
             warnings.append(f"davis/{cam}/events: stored as {ev.dtype}, not floating point: the format's are float64 "

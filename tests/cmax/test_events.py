@@ -146,6 +146,14 @@ def test_from_mvsec():
         E.from_mvsec(arr[:, :3])
     with pytest.raises(EventsError, match=r"shape \(N, 4\)"):
         E.from_mvsec(arr.ravel())
+    # a transposed (4, N) array, and a structured one, are named as such (the bare shape was all the error said)
+    with pytest.raises(EventsError, match=re.escape(f"got (4, {len(arr)}) (transposed: one row per field x, y, t, p; "
+                                                    f"store its transpose, shape ({len(arr)}, 4))")):
+        E.from_mvsec(arr.T)
+    rows = np.zeros(3, [("x", "f8"), ("y", "f8"), ("t", "f8"), ("p", "f8")])
+    with pytest.raises(EventsError, match=re.escape("got (3,) (a structured array: read it with from_structured)")):
+        E.from_mvsec(rows)
+    assert E.mvsec_shape_hint((4, 4)) == "" and E.mvsec_shape_hint((5, 3)) == ""  # (a (4, 4) is no sign of it)
 
 
 def test_from_mvsec_refuses_times_that_are_no_seconds():

@@ -376,6 +376,18 @@ def test_imu_arrays_of_other_shapes_are_named(tmp_path):
         data.imu()
 
 
+def test_transposed_events_are_named(tmp_path):
+    """A file holding MVSEC's events as (4, N), one row per field, was refused naming the shape alone."""
+    ev = _events(100, 5)
+    transposed = tmp_path / "t_data.hdf5"
+    with h5py.File(transposed, "w") as f:
+        f["davis/left/events"] = ev.T
+    with pytest.raises(MvsecFormatError, match=r"t_data.hdf5: davis/left/events: must have shape \(N, 4\) \[x, y, t, "
+                                               r"p\], got \(4, 100\) \(transposed: .* store its transpose, shape "
+                                               r"\(100, 4\)\)"):
+        MvsecData(transposed).open()
+
+
 def test_writer_validates_and_is_atomic(tmp_path):
     ev = _events(100, 5)
     with pytest.raises(MvsecFormatError, match="not sorted"):
@@ -386,6 +398,8 @@ def test_writer_validates_and_is_atomic(tmp_path):
         write_mvsec_data(tmp_path / "a_data.hdf5", {"left": {"events": bad}})
     with pytest.raises(MvsecFormatError, match=r"shape \(N, 4\)"):
         write_mvsec_data(tmp_path / "a_data.hdf5", {"left": {"events": ev[:, :3]}})
+    with pytest.raises(MvsecFormatError, match=r"shape \(N, 4\) \[x, y, t, p\], got \(4, \d+\) \(transposed: one row "):
+        write_mvsec_data(tmp_path / "a_data.hdf5", {"left": {"events": ev.T}})
     with pytest.raises(MvsecFormatError, match="image_raw given without image_raw_ts"):
         write_mvsec_data(
             tmp_path / "a_data.hdf5", {"left": {"events": ev, "image_raw": np.zeros((1, H, W), np.uint8)}}

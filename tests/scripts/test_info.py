@@ -220,6 +220,9 @@ def test_an_imu_with_bad_samples(tmp_path, capsys):
 @pytest.mark.parametrize(("key", "value", "message"), [
     ("davis/left/events", np.arange(8.0), "davis/left/events: must have shape (N, 4) [x, y, t, p], got (8,)"),
     ("davis/left/events", np.zeros((2, 3)), "davis/left/events: must have shape (N, 4) [x, y, t, p], got (2, 3)"),
+    ("davis/left/events", np.zeros((4, 6)), "davis/left/events: must have shape (N, 4) [x, y, t, p], got (4, 6) "
+                                            "(transposed: one row per field x, y, t, p; store its transpose, shape "
+                                            "(6, 4))"),
     ("davis/left/image_raw", np.zeros((2, 3), np.uint8), "davis/left/image_raw: must have shape (M, H, W), got (2, 3)"),
     ("davis/left/image_raw_ts", 1.0, "davis/left/image_raw_ts: must have shape (M,), got ()"),
     ("davis/left/pose_ts", 1.0, "davis/left/pose_ts: must have shape (M,), got ()"),
