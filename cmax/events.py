@@ -553,7 +553,10 @@ def _from_arrays(x, y, t, p, sensor_size, time_unit: str | None, check_resolutio
     arrays = [np.asarray(a) for a in (x, y, t, p)]
     for name, arr in zip("xytp", arrays, strict=True):
         if arr.ndim != 1:
-            raise EventsError(f"field {name!r} must be 1-D, got shape {arr.shape}")
+            hint = ""
+            if arr.ndim == 2 and 1 in arr.shape:  # (a column or a row vector: one value per event all the same)
+                hint = f" (a {'column' if arr.shape[1] == 1 else 'row'}: store or pass it flat, {name}.ravel())"
+            raise EventsError(f"field {name!r} must be 1-D, got shape {arr.shape}{hint}")
     lengths = {len(a) for a in arrays}
     if len(lengths) != 1:
         raise EventsError(f"fields have different lengths: {[len(a) for a in arrays]}")
@@ -683,7 +686,7 @@ def load_npz(path: str | Path, sensor_size: tuple[int, int] | None = None, *,
         with np.load(path, allow_pickle=False) as data:
             missing = [k for k in "txyp" if k not in data.files]
             if missing:
-                raise EventsError(f"{path}: missing array(s) {missing} (has {data.files})")
+                raise EventsError(f"{path}: missing array(s) {missing} (has {data.files}){_npz_layout_hint(data)}")
             arrays = {k: data[k] for k in "txyp"}
             if sensor_size is None:
                 if "sensor_size" in data.files:
@@ -701,6 +704,30 @@ def load_npz(path: str | Path, sensor_size: tuple[int, int] | None = None, *,
                             check_resolution=False)
     except EventsError as exc:
         raise EventsError(f"{path}: {exc}") from exc
+
+
+def _npz_layout_hint(data) -> str:
+    """How to read an ``.npz`` (``data``, the open np.load) that lacks some of the arrays t, x, y, p but holds the
+    events in another common layout: one structured array of fields x, y, t, p (tonic's), one (N, 4) array (MVSEC's
+    x, y, t, p columns), or the columns under :func:`from_structured`'s aliases (``ts``, ``polarity``); else ``""``."""
+    names = list(data.files)
+    aliases = {"t": ("t", "timestamp", "ts"), "p": ("p", "polarity", "pol"), "x": ("x",), "y": ("y",)}
+    if all(any(o in names for o in options) for options in aliases.values()):
+        return ("; it holds them under other names: rename them t, x, y, p, or read it with "
+                "cmax.events.from_structured(np.load(path))")
+    for name in names:
+        try:
+            a = data[name]
+        except Exception:  # (an array np.load cannot read: the layout is not this one)
+            continue
+        fields = a.dtype.names or ()
+        if a.ndim == 1 and all(any(o in fields for o in options) for options in aliases.values()):
+            return (f"; {name!r} is a structured array of the events' fields: read it with "
+                    f"cmax.events.from_structured(np.load(path)[{name!r}]), or store its fields as arrays t, x, y, p")
+        if a.ndim == 2 and a.shape[1] == 4 and a.dtype.kind in "iuf":
+            return (f"; {name!r} is an (N, 4) array: if its columns are x, y, t [s], p (MVSEC's layout), read it with "
+                    f"cmax.events.from_mvsec(np.load(path)[{name!r}]), or store them as arrays t, x, y, p")
+    return ""
 
 
 def _regular_file(path) -> Path:

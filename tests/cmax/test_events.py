@@ -600,6 +600,43 @@ def test_implausible_rate():
                                                                                          "as ms they span 0.01 s")
 
 
+def test_npz_of_another_layout_names_the_way_to_read_it(tmp_path):
+    """An .npz holding the events in another common layout was refused with the arrays it lacks alone: one
+    structured array (tonic's), one (N, 4) array (MVSEC's columns), the columns under from_structured's aliases,
+    or a column vector t. The error now says how to read each; the ways it names give the canonical events."""
+    n = 50
+    t, x, y, p = np.arange(n) * 100, np.arange(n) % 30, np.arange(n) % 20, np.arange(n) % 2
+    want = E.from_arrays(x, y, t, p)
+    rows = np.zeros(n, [("t", "<i8"), ("x", "<i2"), ("y", "<u2"), ("p", "?")])
+    rows["t"], rows["x"], rows["y"], rows["p"] = t, x, y, p
+    cases = {
+        "struct": ({"events": rows}, r"'events' is a structured array of the events' fields: read it with "
+                                     r"cmax\.events\.from_structured\(np\.load\(path\)\['events'\]\)",
+                   lambda d: E.from_structured(d["events"])),
+        "mvsec": ({"ev": np.stack([x, y, t * 1e-6, np.where(p > 0, 1.0, -1.0)], axis=1)},
+                  r"'ev' is an \(N, 4\) array: if its columns are x, y, t \[s\], p \(MVSEC's layout\), read it with "
+                  r"cmax\.events\.from_mvsec\(np\.load\(path\)\['ev'\]\)", lambda d: E.from_mvsec(d["ev"], None)),
+        "aliases": ({"ts": t, "x": x, "y": y, "polarity": p}, r"missing array\(s\) \['t', 'p'\] .*it holds them under "
+                    r"other names: rename them t, x, y, p, or read it with cmax\.events\.from_structured\(np\.load\("
+                    r"path\)\)", E.from_structured),
+        "column": ({"t": t[:, None], "x": x, "y": y, "p": p}, r"field 't' must be 1-D, got shape \(50, 1\) \(a column: "
+                   r"store or pass it flat, t\.ravel\(\)\)", None),
+    }
+    for name, (arrays, message, read) in cases.items():
+        path = tmp_path / f"{name}.npz"
+        np.savez(path, **arrays)
+        with pytest.raises(EventsError, match=message):
+            E.load_npz(path)
+        if read is not None:
+            with np.load(path) as data:
+                got = read(data)
+            assert all(np.array_equal(getattr(got, k), getattr(want, k)) for k in "xytp"), name
+    path = tmp_path / "other.npz"  # (arrays of no such layout: no hint)
+    np.savez(path, a=np.zeros((3, 5)))
+    with pytest.raises(EventsError, match=r"missing array\(s\) \['t', 'x', 'y', 'p'\] \(has \['a'\]\)$"):
+        E.load_npz(path)
+
+
 def test_npz_bad_data_names_the_file(tmp_path):
     path = tmp_path / "unsorted.npz"
     np.savez(path, t=np.array([3, 1, 2]), x=np.zeros(3), y=np.zeros(3), p=np.ones(3))
