@@ -83,8 +83,12 @@ class PinholeCamera:
             raise CameraError(f"the events' sensor_size must be (H, W), two positive whole numbers, "
                               f"got {sensor_size!r}")
         if size != self.sensor_size:
+            # (a camera built with its size as (width, height), Kalibr's resolution order: the same size turned round)
+            hint = (" (the same size transposed: a sensor_size is (height, width), rows first; was the camera's given "
+                    "as (width, height), Kalibr's resolution order?)" if size == self.sensor_size[::-1] else
+                    ": wrong calibration")
             raise CameraError(f"the calibration is for a {self.sensor_size[0]}x{self.sensor_size[1]} (H x W) "
-                              f"sensor, the events are {sensor_size[0]}x{sensor_size[1]}: wrong calibration")
+                              f"sensor, the events are {size[0]}x{size[1]}{hint}")
 
     def normalize(self, x, y) -> tuple[np.ndarray, np.ndarray]:
         """Pixel (x, y) -> normalised (xn, yn), float64."""

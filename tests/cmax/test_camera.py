@@ -1,3 +1,4 @@
+import re
 from fractions import Fraction
 
 import numpy as np
@@ -37,6 +38,15 @@ def test_bad_input():
     with pytest.raises(CameraError, match="wrong calibration"):
         CAM.check_sensor_size((180, 240))
     CAM.check_sensor_size((260, 346))
+    # a camera built with its size as (width, height): the same size turned round is named as such, not as another
+    # camera's calibration
+    turned = PinholeCamera(CAM.fx, CAM.fy, CAM.cx, CAM.cy, (346, 260))
+    with pytest.raises(CameraError, match=re.escape(
+            "the calibration is for a 346x260 (H x W) sensor, the events are 260x346 (the same size transposed: a "
+            "sensor_size is (height, width), rows first; was the camera's given as (width, height)")):
+        turned.check_sensor_size((260, 346))
+    with pytest.raises(CameraError, match="the events are 180x240: wrong calibration"):
+        turned.check_sensor_size([np.int64(180), 240.0])
     with pytest.raises(CameraError, match="Z > 0"):
         CAM.project([[0.0, 0.0, -1.0]])
 
