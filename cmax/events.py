@@ -671,7 +671,8 @@ def load_npz(path: str | Path, sensor_size: tuple[int, int] | None = None, *,
     """Events from an ``.npz`` holding arrays t, x, y, p (integer t = microseconds).
 
     When ``sensor_size`` is None, a ``sensor_size`` / ``height`` + ``width`` entry in the file is used
-    if present.
+    if present; a ``sensor_size`` given that differs from it is used, with a warning naming both (the rule of
+    DSEC's reader, :class:`cmax.dsec.DsecEvents`).
     """
     path = _regular_file(path)
     try:
@@ -688,12 +689,23 @@ def load_npz(path: str | Path, sensor_size: tuple[int, int] | None = None, *,
             if missing:
                 raise EventsError(f"{path}: missing array(s) {missing} (has {data.files}){_npz_layout_hint(data)}")
             arrays = {k: data[k] for k in "txyp"}
-            if sensor_size is None:
+            stored, where = None, None
+            try:
                 if "sensor_size" in data.files:
-                    sensor_size = _npz_sensor_size(path, "the sensor_size entry", data["sensor_size"])
+                    where = "the sensor_size entry"
+                    stored = _npz_sensor_size(path, where, data["sensor_size"])
                 elif "height" in data.files and "width" in data.files:
-                    sensor_size = _npz_sensor_size(path, "the height and width entries",
-                                                   np.concatenate([np.ravel(data["height"]), np.ravel(data["width"])]))
+                    where = "the height and width entries"
+                    stored = _npz_sensor_size(path, where,
+                                              np.concatenate([np.ravel(data["height"]), np.ravel(data["width"])]))
+            except EventsError:
+                if sensor_size is None:
+                    raise
+                stored = None  # (a bad entry that the size given replaces: used as before, unsaid)
+            if sensor_size is None:
+                sensor_size = stored
+            else:
+                _given_size_differs(path, sensor_size, stored, where)
     except EventsError:
         raise
     except Exception as exc:  # zipfile.BadZipFile, EOFError, ValueError, ...
@@ -728,6 +740,22 @@ def _npz_layout_hint(data) -> str:
             return (f"; {name!r} is an (N, 4) array: if its columns are x, y, t [s], p (MVSEC's layout), read it with "
                     f"cmax.events.from_mvsec(np.load(path)[{name!r}]), or store them as arrays t, x, y, p")
     return ""
+
+
+def _given_size_differs(path, given, stored, where: str | None) -> None:
+    """A warning where the ``sensor_size`` given differs from the one the event file states (``stored``, in
+    ``where``), which is then not used: said, as DSEC's reader says it (``cmax solve --sensor-size`` on an .npz or
+    a .txt replaced the file's own without a word)."""
+    if stored is None:
+        return
+    try:
+        h, w = (int(v) for v in given)
+    except (TypeError, ValueError):  # (a bad size: from_arrays names it)
+        return
+    if (h, w) != tuple(int(v) for v in stored):
+        say = "say" if where.endswith("entries") else "says"
+        warnings.warn(f"{path}: sensor size {h} x {w} (H x W) given, but {where} {say} {stored[0]} x {stored[1]}; "
+                      f"using {h} x {w}", stacklevel=3)
 
 
 def _regular_file(path) -> Path:
@@ -833,15 +861,17 @@ def load_txt(path: str | Path, sensor_size: tuple[int, int] | None = None, *,
 
     Values are separated by whitespace or commas; text after ``#`` is a comment. An optional line of two
     integers before the first event is the sensor's ``width height`` (rpg_e2vid's header), used when
-    ``sensor_size`` is None. Times written as integers (the first event's has no decimal point or exponent)
-    are read exactly as int64 and taken as microseconds, others as float64 seconds, unless ``time_unit``
-    says otherwise (the rule of :func:`load_npz`); polarity as {0, 1} or {-1, +1}. A name ending ``.gz`` is
-    read through gzip. A file with no event line gives no events.
+    ``sensor_size`` is None (one given that differs from it is used, with a warning). Times written as integers
+    (the first event's has no decimal point or exponent) are read exactly as int64 and taken as microseconds,
+    others as float64 seconds, unless ``time_unit`` says otherwise (the rule of :func:`load_npz`); polarity as
+    {0, 1} or {-1, +1}. A name ending ``.gz`` is read through gzip. A file with no event line gives no events.
     """
     path = _regular_file(path)
     skip, header_size, integer_times, delimiter = _txt_layout(path)
     if sensor_size is None:
         sensor_size = header_size
+    else:
+        _given_size_differs(path, sensor_size, header_size, "its 'width height' first line")
     if skip < 0:
         empty = np.zeros(0)
         return from_arrays(empty, empty, empty, empty, sensor_size, time_unit=time_unit)

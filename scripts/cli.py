@@ -171,8 +171,8 @@ def _add_solve(p: argparse.ArgumentParser) -> None:
                         "(the flow in px/s is then estimated over that longer time); default 0: off")
     p.add_argument("--sensor-size", type=int, nargs=2, default=None, metavar=("H", "W"),
                    help="sensor height and width: an event file's (default: an .npz's sensor_size or height and width "
-                        "entries, a .txt's 'width height' first line, else its largest coordinates, with a note); "
-                        "checked against an MVSEC file's own")
+                        "entries, a .txt's 'width height' first line, else its largest coordinates, with a note; one "
+                        "that differs from the file's is used, with a warning); checked against an MVSEC file's own")
     p.add_argument("--time-unit", choices=tuple(TIME_UNITS), default=None,
                    help="event file (.npz, .txt): the unit of its t (default: integers microseconds, floating-point "
                         "values seconds; times that read as centuries past now in that unit are refused, naming the "

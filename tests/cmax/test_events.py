@@ -253,11 +253,13 @@ def test_npz_round_trip(tmp_path):
     np.testing.assert_array_equal(ev.x, x.astype(np.float32))
     np.testing.assert_array_equal(ev.p, p)
     np.testing.assert_allclose(ev.t, (t * 1e6).astype(np.int64) * 1e-6, rtol=0, atol=1e-12)
-    # height / width entries are used too; an explicit sensor_size wins
+    # height / width entries are used too; an explicit sensor_size wins, with a warning where it differs
     path2 = tmp_path / "ev2.npz"
     np.savez(path2, t=t, x=x, y=y, p=p, height=np.array(20), width=np.array(30))
     assert E.load_npz(path2).sensor_size == (20, 30)
-    assert E.load_npz(path2, sensor_size=(25, 35)).sensor_size == (25, 35)
+    with pytest.warns(UserWarning, match=r"ev2\.npz: sensor size 25 x 35 \(H x W\) given, but the height and width "
+                                         r"entries say 20 x 30; using 25 x 35$"):
+        assert E.load_npz(path2, sensor_size=(25, 35)).sensor_size == (25, 35)
     np.testing.assert_array_equal(E.load_npz(path2).t, t)
 
 

@@ -57,7 +57,9 @@ def test_header_comments_commas_and_gzip(tmp_path):
     assert ev.sensor_size == (180, 240) and len(ev) == 2
     np.testing.assert_array_equal(ev.x, [1, 3])
     np.testing.assert_array_equal(ev.p, [1, -1])
-    assert load_txt(tmp_path / "ev.txt", sensor_size=(200, 300)).sensor_size == (200, 300)  # (the caller's wins)
+    with pytest.warns(UserWarning, match=r"sensor size 200 x 300 \(H x W\) given, but its 'width height' first "
+                                         r"line says 180 x 240; using 200 x 300$"):
+        assert load_txt(tmp_path / "ev.txt", sensor_size=(200, 300)).sensor_size == (200, 300)  # (the caller's wins)
     plain = _write(tmp_path / "plain.txt", ["240 180", "0.001 1 2 1", "0.003 5 6 0"])
     gz = tmp_path / "plain.txt.gz"
     gz.write_bytes(gzip.compress(plain.read_bytes()))

@@ -185,8 +185,9 @@ def test_help_says_the_defaults_the_readme_states(capsys, monkeypatch):
     out = _help(capsys, monkeypatch, "solve")
     flat = " ".join(out.split())
     assert ("--sensor-size H W sensor height and width: an event file's (default: an .npz's sensor_size or height "
-            "and width entries, a .txt's 'width height' first line, else its largest coordinates, with a note); "
-            "checked against an MVSEC file's own --time-unit") in flat, out
+            "and width entries, a .txt's 'width height' first line, else its largest coordinates, with a note; one "
+            "that differs from the file's is used, with a warning); checked against an MVSEC file's own --time-unit"
+            ) in flat, out
     out = _help(capsys, monkeypatch, "tables")
     assert re.search(r"\n  --format \{markdown,latex\}\s+the tables' format: markdown \(default\) or latex\n", out), out
 

@@ -59,6 +59,28 @@ def test_solve_a_text_file_as_the_same_npz(tmp_path, capsys):
     assert rc == 0 and "(0 solved now, 3 reused)" in stdout, err
 
 
+def test_a_sensor_size_other_than_the_files_is_used_with_a_warning(tmp_path, capsys):
+    """``--sensor-size`` that differs from the size an .npz (its sensor_size entry) or a .txt (its 'width height'
+    line) states replaced the file's own without a word (a DSEC file's is warned about); now it is used with a
+    warning naming both, and the file's own size given again warns of nothing."""
+    import warnings
+
+    npz, txt = _npz(tmp_path), _txt(tmp_path)
+    for path, where in ((npz, "the sensor_size entry"), (txt, "its 'width height' first line")):
+        out = tmp_path / f"{path.suffix[1:]}.h5"
+        with pytest.warns(UserWarning) as record:
+            rc, _, err = _run(capsys, path, "--out", out, "--window-ms", 30, "--sensor-size", H + 2, W + 3)
+        assert rc == 0, err
+        assert [str(w.message) for w in record] == [f"{path}: sensor size {H + 2} x {W + 3} (H x W) given, but "
+                                                    f"{where} says {H} x {W}; using {H + 2} x {W + 3}"]
+        assert read_result(out, load_flow=False).sensor_size == (H + 2, W + 3)
+        with warnings.catch_warnings(record=True) as record:
+            warnings.simplefilter("always")
+            rc, _, err = _run(capsys, path, "--out", out, "--window-ms", 30, "--sensor-size", H, W, "--overwrite")
+        assert rc == 0, err
+        assert not [w for w in record if "given, but" in str(w.message)], [str(w.message) for w in record]
+
+
 def test_text_without_header_infers_the_size_and_takes_time_unit(tmp_path, capsys):
     txt = _txt(tmp_path, header=False, integer_times=False)  # float seconds
     out = tmp_path / "r.h5"
