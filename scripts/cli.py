@@ -1454,8 +1454,11 @@ def _run_tables(args) -> int:
 
     mvsec_dirs = [d for d in args.dirs if not dsec_only(Path(d))]
     if dsec and not mvsec_dirs:
-        for given, option in ((args.published, "--published"), (args.sequences, "--sequences")):
-            if given:  # (the DSEC table has no published rows, and its columns are its score files' sequences)
+        # (the DSEC table has no published rows, its columns are its score files' sequences, and it mixes no
+        # protocols: its score files are all of DSEC's one; --allow-mixed-protocols was dropped without a word)
+        for given, option in ((args.published, "--published"), (args.sequences, "--sequences"),
+                              (args.allow_mixed_protocols, "--allow-mixed-protocols")):
+            if given:
                 raise CliError(f"{option} applies to the MVSEC tables (metrics.json files of cmax evaluate); "
                                f"{', '.join(args.dirs)} hold{'s' if len(args.dirs) == 1 else ''} only DSEC score "
                                "files (cmax evaluate-dsec-flow --out), whose table takes every sequence they score")

@@ -129,11 +129,12 @@ def test_figure_count_without_figures_is_refused(tmp_path, capsys):
     assert not (tmp_path / "s.json").exists() and not (tmp_path / "figs").exists()
 
 
-@pytest.mark.parametrize("option", [["--published"], ["--sequences", "zurich_city_11_a"]])
+@pytest.mark.parametrize("option", [["--published"], ["--sequences", "zurich_city_11_a"], ["--allow-mixed-protocols"]])
 def test_tables_of_dsec_scores_only_refuse_the_mvsec_tables_options(tmp_path, capsys, option):
     """``cmax tables`` of folders holding only DSEC score files printed their table and dropped ``--published`` (the
-    paper's MVSEC rows) and ``--sequences`` (the MVSEC tables' columns) without a word; now refused, naming the
-    option. Without them the DSEC table is printed."""
+    paper's MVSEC rows), ``--sequences`` (the MVSEC tables' columns) and ``--allow-mixed-protocols`` (the MVSEC
+    evaluations' protocols; the DSEC table has one) without a word; now refused, naming the option. Without them
+    the DSEC table is printed."""
     import json
 
     from eval.tables import DSEC_FLOW_PROTOCOL
