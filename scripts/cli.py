@@ -1470,6 +1470,17 @@ def _run_tables(args) -> int:
                   file=sys.stderr)
         return 0
     args.dirs = mvsec_dirs
+    if args.published and args.sequences:
+        # (the published rows are of the paper's sequences: under other columns they were dropped without a word,
+        # the caption still saying "Published rows: as reported in Zhu et al. 2019")
+        from eval.tables import PUBLISHED_DEPTH, PUBLISHED_EGOMOTION, PUBLISHED_FLOW
+
+        held = sorted({key[0] if isinstance(key, tuple) else key
+                       for row in (*PUBLISHED_FLOW, *PUBLISHED_EGOMOTION, *PUBLISHED_DEPTH) for key in row.results})
+        if not set(args.sequences) & set(held):
+            raise CliError(f"--published adds the paper's rows, which are of {', '.join(held)}; none of them is a "
+                           f"--sequences column ({', '.join(args.sequences)}): add one to --sequences, or drop "
+                           "--published")
     res = load_results(args.dirs, allow_mixed_protocols=args.allow_mixed_protocols)
     found = ({seq for row in res.flow for seq, _ in row.results} | {seq for row in res.egomotion for seq in row.results}
              | {seq for row in res.depth for seq in row.results})

@@ -115,6 +115,23 @@ def test_tables_other_sequences(tmp_path, capsys):
     assert rc == 0 and "| dt = 1 frame | toy | 2.00 | 0.0 |" in stdout
 
 
+def test_tables_published_needs_a_column_of_the_papers(tmp_path, capsys):
+    """``--published`` with ``--sequences`` none of which the paper's rows are of: the rows were dropped without a
+    word (the caption still said "Published rows: ..."); now refused, naming both options. With one of the paper's
+    sequences among the columns the published rows are shown."""
+    seq = make_sequence(tmp_path)
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V + np.array([0, 2.0]) / (t1 - t0))
+    assert cli(capsys, "evaluate", "--data", seq["data"], "--gt", seq["gt"], "--pred", pred, "--dt", 1,
+               "--out", tmp_path / "ev", "--no-progress", "--figures", 0)[0] == 0
+    rc, stdout, err = cli(capsys, "tables", tmp_path / "ev", "--sequences", "seq", "--published")
+    assert rc == 2 and not stdout, (stdout, err)
+    assert "cmax: error: --published adds the paper's rows, which are of " in err and "indoor_flying1" in err, err
+    assert "none of them is a --sequences column (seq)" in err, err
+    rc, stdout, err = cli(capsys, "tables", tmp_path / "ev", "--sequences", "seq", "indoor_flying1", "--published")
+    assert rc == 0, err
+    assert "| dt = 1 frame | toy | 2.00 | 0.0 |" in stdout and "| Zhu et al. 2019 (published) |" in stdout, stdout
+
+
 def test_evaluate_resume_and_protocol(evaluated, capsys):
     seq, pred, out, *_ = evaluated
     base = ["evaluate", "--data", seq["data"], "--gt", seq["gt"], "--pred", pred, "--dt", 1, "--out", out,
