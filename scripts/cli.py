@@ -1128,11 +1128,13 @@ def _run_solve(args) -> int:
     if len(windows) > 100_000:
         print(f"cmax: note: {len(windows)} windows (one part file each until the run ends); check the window "
               "options' units (--window-ms is in milliseconds)", file=sys.stderr)
+    figure_source = source  # (--figure's events: those the flow is of)
     if args.method == "patch":
         solver = partial(solve_patch_flow, config=config)
         rectified = {}
         if args.rectify_map is not None:
             solver, rectified = _on_rectified_grid(solver, args.rectify_map, source.sensor_size)
+            figure_source = _RectifiedEvents(source, solver.rectify)
         if args.flicker_filter:
             from cmax.flicker import FlickerFiltered
 
@@ -1198,8 +1200,8 @@ def _run_solve(args) -> int:
             print("cmax: note: no windows, no figure written", file=sys.stderr)
         else:
             flow_of = partial(read_window_flow, report.path)
-            print(f"  figure -> {save_solve_figure(args.figure, source, result, flow_of=flow_of)}")
-            _print_contrast(source, result, flow_of)
+            print(f"  figure -> {save_solve_figure(args.figure, figure_source, result, flow_of=flow_of)}")
+            _print_contrast(figure_source, result, flow_of)
     if len(result) and s["status_counts"].get("error", 0) == len(result):
         k, status = s["first_messages"]["error"]
         print(f"cmax: error: the solver failed on every window (the first, window {k}: {status}); "
@@ -1225,6 +1227,19 @@ def _on_rectified_grid(solver, map_path, sensor_size):
 
     return (OnRectifiedGrid(solver, dsec_rectification(map_path, sensor_size)),
             {"rectify_map_file": str(Path(map_path).resolve()), "flow_grid": "rectified"})
+
+
+class _RectifiedEvents:
+    """The event source ``source`` (``events(i0, i1)``) with its events rectified by ``rectify``: ``--figure``'s
+    events with ``--rectify-map``, on the rectified image where the flow is and as the solver saw them (the raw
+    events were drawn, and their contrast measured, moved each by the flow of the rectified pixel at its raw
+    coordinates)."""
+
+    def __init__(self, source, rectify) -> None:
+        self.source, self.rectify = source, rectify
+
+    def events(self, i0: int, i1: int):
+        return self.rectify(self.source.events(i0, i1))
 
 
 def _had_gyro(status: str) -> bool:

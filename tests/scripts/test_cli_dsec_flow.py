@@ -151,3 +151,47 @@ def test_tables_of_dsec_scores_only_refuse_the_mvsec_tables_options(tmp_path, ca
     assert not out
     assert main(["tables", str(scores.parent)]) == 0
     assert "zurich_city_11_a" in capsys.readouterr().out
+
+
+def test_figure_with_rectify_map_draws_the_rectified_events(tmp_path, capsys, monkeypatch):
+    """``--figure`` with ``--rectify-map``: the flow is on the rectified image, and the figure (and the contrast
+    line printed with it) moved the raw events by it, each by the flow of another pixel; now the events drawn are
+    those the solver saw, rectified by the map (here a shift of 25 px in x, the events it moves off the image
+    dropped)."""
+    import h5py
+
+    import eval.figures_solve as figures_solve
+
+    x, y, t, p = _moving_events()
+    npz = tmp_path / "e.npz"
+    np.savez(npz, t=t, x=x, y=y, p=p, sensor_size=np.array([H, W]))
+    ys, xs = np.mgrid[0:H, 0:W].astype(np.float64)
+    with h5py.File(tmp_path / "rectify_map.h5", "w") as f:
+        f["rectify_map"] = np.stack([xs + 25.0, ys], axis=2)
+    seen = {}
+    draw, gains = figures_solve.save_solve_figure, figures_solve.contrast_gains
+
+    def figure(path, source, result, **kwargs):
+        seen["figure"] = source
+        return draw(path, source, result, **kwargs)
+
+    def contrast(source, result, **kwargs):
+        seen["contrast"] = source
+        return gains(source, result, **kwargs)
+
+    monkeypatch.setattr(figures_solve, "save_solve_figure", figure)
+    monkeypatch.setattr(figures_solve, "contrast_gains", contrast)
+    rc, stdout, err = _solve(capsys, npz, "--rectify-map", tmp_path / "rectify_map.h5", "--window-ms", 30,
+                             "--figure", tmp_path / "f.png", "--out", tmp_path / "r.h5")
+    assert rc == 0, err
+    assert "figure ->" in stdout and (tmp_path / "f.png").is_file()
+    r = read_result(tmp_path / "r.h5", load_flow=False)
+    assert r.attrs["flow_grid"] == "rectified" and r.ok.any()
+    assert np.any(x + 25 > W - 0.5)  # (the map moves some events off the image)
+    for source in (seen["figure"], seen["contrast"]):
+        for k in range(len(r)):
+            i0, i1 = int(r.event_i0[k]), int(r.event_i1[k])
+            keep = x[i0:i1] + 25 <= W - 0.5  # (more than half a pixel past the border: dropped)
+            ev = source.events(i0, i1)
+            np.testing.assert_array_equal(ev.x, x[i0:i1][keep] + 25.0)
+            np.testing.assert_array_equal(ev.y, y[i0:i1][keep])
