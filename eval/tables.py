@@ -435,7 +435,9 @@ def flow_table(rows: Iterable[FlowRow], fmt: str = "markdown", include_published
                "evflownet: EV-FlowNet's central 256 x 256 crop, 1 - share with EE < 3 px).")
     if protocols:
         caption += " Protocol: " + ", ".join(protocols) + "."
-    if include_published:
+    # (only where one is shown, as the egomotion and depth tables say theirs: under columns none of them has a
+    # figure in, the published rows have no row in any block, and the caption still named them)
+    if any(r.published and any((seq, int(dt)) in r.results for seq in sequences for dt in dts) for r in rows):
         caption += (" Published rows: as reported in Zhu et al. 2019 (CVPR), the optical flow table (EV-FlowNet's "
                     "row as given there), under their own evaluation (EV-FlowNet's: the central 256 x 256 crop), not "
                     "necessarily this table's protocol.")

@@ -385,6 +385,17 @@ def test_published_egomotion_and_depth_rows_are_cited_and_left_out_where_they_ha
     assert "Zhu et al. 2019 (CVPR), the optical flow table" in flow_table([ours()], include_published=True)
 
 
+def test_published_flow_rows_are_cited_only_where_shown():
+    """The flow table's caption named the published rows under any columns, also where none of them has a figure
+    (simulated sequences: no published row in any block); now only where one is shown, as the egomotion and depth
+    tables' captions do."""
+    row = FlowRow("ours", {("sim_a", 1): (0.5, 1.0)})
+    text = flow_table([row], include_published=True, sequences=["sim_a"])
+    assert "| ours | 0.50 | 1.0 |" in text and "(published)" not in text and "Published rows" not in text, text
+    text = flow_table([row], include_published=True, sequences=["sim_a", "indoor_flying1"])
+    assert "| Zhu et al. 2019 (published) |" in text and "Published rows: as reported in Zhu et al. 2019" in text
+
+
 def test_egomotion_and_depth_tables_state_the_windows_dt(tmp_path):
     """The flow table has a block per dt; the egomotion and depth tables said nothing of their windows' length, so
     a dt = 1 result and a dt = 4 one sat side by side as if comparable."""
