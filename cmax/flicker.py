@@ -188,6 +188,10 @@ class FlickerFiltered(ForwardsSolverTraits):
             _frequency(self.frequency_hz)
         _thresholds(self.min_events, self.min_coherence)
 
+    def kept(self, events: Events) -> Events:
+        """The events the wrapped solver is given of ``events``: those of the pixels not found flickering."""
+        return remove_flicker(events, self.frequency_hz, self.min_events, self.min_coherence)[0]
+
     def __call__(self, events: Events, t0_s: float, t1_s: float, sensor_size=None, **kwargs):
         kept, mask, _ = remove_flicker(events, self.frequency_hz, self.min_events, self.min_coherence)
         result = self.solver(kept, t0_s, t1_s, sensor_size, **kwargs)

@@ -1128,21 +1128,24 @@ def _run_solve(args) -> int:
     if len(windows) > 100_000:
         print(f"cmax: note: {len(windows)} windows (one part file each until the run ends); check the window "
               "options' units (--window-ms is in milliseconds)", file=sys.stderr)
-    figure_source = source  # (--figure's events: those the flow is of)
+    figure_steps = []  # (--figure's events as the solver is given them: the flicker removed, rectified)
     if args.method == "patch":
         solver = partial(solve_patch_flow, config=config)
         rectified = {}
         if args.rectify_map is not None:
             solver, rectified = _on_rectified_grid(solver, args.rectify_map, source.sensor_size)
-            figure_source = _RectifiedEvents(source, solver.rectify)
+            figure_steps.append(solver.rectify)
         if args.flicker_filter:
             from cmax.flicker import FlickerFiltered
 
             solver = FlickerFiltered(solver, args.flicker_hz)
+            figure_steps.insert(0, solver.kept)  # (on the raw events, before the rectification)
         method_attrs = {"method": "patch_flow", "solver": config.to_attrs(), **rectified}
         min_events = config.min_events
     else:
         solver, method_attrs = _egomotion_solver(args, source, config)
+        if args.flicker_filter:  # (the outermost wrapper; the dense outputs are on the raw grid)
+            figure_steps.append(solver.kept)
         # the table row's name: a gyro-aided solve is another method than the vision one
         method_attrs["method"] = args.method.replace("-", "_") + ("_gyro" if args.gyro else "")
         min_events = method_attrs["solver"]["min_events"]
@@ -1200,6 +1203,7 @@ def _run_solve(args) -> int:
             print("cmax: note: no windows, no figure written", file=sys.stderr)
         else:
             flow_of = partial(read_window_flow, report.path)
+            figure_source = _SolvedEvents(source, figure_steps) if figure_steps else source
             print(f"  figure -> {save_solve_figure(args.figure, figure_source, result, flow_of=flow_of)}")
             _print_contrast(figure_source, result, flow_of)
     if len(result) and s["status_counts"].get("error", 0) == len(result):
@@ -1229,17 +1233,23 @@ def _on_rectified_grid(solver, map_path, sensor_size):
             {"rectify_map_file": str(Path(map_path).resolve()), "flow_grid": "rectified"})
 
 
-class _RectifiedEvents:
-    """The event source ``source`` (``events(i0, i1)``) with its events rectified by ``rectify``: ``--figure``'s
-    events with ``--rectify-map``, on the rectified image where the flow is and as the solver saw them (the raw
-    events were drawn, and their contrast measured, moved each by the flow of the rectified pixel at its raw
-    coordinates)."""
+class _SolvedEvents:
+    """The event source ``source`` (``events(i0, i1)``) with its events prepared by ``steps`` (events -> events,
+    in turn) as the solver takes them: ``--figure``'s events with ``--flicker-filter`` (the flickering pixels'
+    events removed, by the filter's detection on the window's own events) and ``--rectify-map`` (on the rectified
+    image, where the flow is); the solvers' own steps (the hot pixels' events dropped) are not repeated. The raw
+    events were drawn, and their contrast measured: a lamp's events, moved by the flow, hid the gain (a 0.4 s
+    simulated flashing scene at half scale, every third frame window: median x1.008 against x1.040 without
+    them), and raw events were moved each by the flow of the rectified pixel at its raw coordinates."""
 
-    def __init__(self, source, rectify) -> None:
-        self.source, self.rectify = source, rectify
+    def __init__(self, source, steps) -> None:
+        self.source, self.steps = source, tuple(steps)
 
     def events(self, i0: int, i1: int):
-        return self.rectify(self.source.events(i0, i1))
+        events = self.source.events(i0, i1)
+        for step in self.steps:
+            events = step(events)
+        return events
 
 
 def _had_gyro(status: str) -> bool:

@@ -1049,3 +1049,47 @@ def test_stereo_depth_matching_without_the_stereo_method_is_refused(tmp_path, ca
                                       "stereo-egomotion", "--calib", "c", "--stereo-depth", "matching",
                                       "--no-static-depth", "--smooth-velocity", "0.2", "--smooth-refine"])
     _check_solve_args(args)
+
+
+def test_figure_with_flicker_filter_draws_the_events_the_solver_was_given(tmp_path, capsys, monkeypatch):
+    """``--figure`` with ``--flicker-filter``: the figure and its contrast line took every raw event, a lamp's too,
+    moved by the flow (the gain they report was the lamp's smear: median x1.008 against x1.040 without it on a
+    simulated flashing scene); now the events drawn are those the solver was given, the flickering pixels' removed
+    (by the filter's detection on the window's own events)."""
+    import eval.figures_solve as figures_solve
+    from cmax.flicker import remove_flicker
+    from tests.cmax.test_flicker import SHAPE, _with_lamp
+
+    ev, lamp, _ = _with_lamp()
+    npz = tmp_path / "lamp.npz"
+    np.savez(npz, t=ev.t, x=ev.x.astype(np.int64), y=ev.y.astype(np.int64), p=np.where(ev.p > 0, 1, 0),
+             sensor_size=np.array(SHAPE))
+    seen = {}
+    draw, gains = figures_solve.save_solve_figure, figures_solve.contrast_gains
+
+    def figure(path, source, result, **kwargs):
+        seen["figure"] = source
+        return draw(path, source, result, **kwargs)
+
+    def contrast(source, result, **kwargs):
+        seen["contrast"] = source
+        return gains(source, result, **kwargs)
+
+    monkeypatch.setattr(figures_solve, "save_solve_figure", figure)
+    monkeypatch.setattr(figures_solve, "contrast_gains", contrast)
+    rc, stdout, err = _run(capsys, npz, "--flicker-filter", "--window-ms", 50, "--figure", tmp_path / "f.png",
+                           "--out", tmp_path / "r.h5")
+    assert rc == 0, err
+    assert "figure ->" in stdout and (tmp_path / "f.png").is_file()
+    r = read_result(tmp_path / "r.h5", load_flow=False)
+    assert len(r) == 2 and all(n > 0 for n in r.extras["flicker_pixels"])
+    for source in (seen["figure"], seen["contrast"]):
+        for k in range(len(r)):
+            i0, i1 = int(r.event_i0[k]), int(r.event_i1[k])
+            raw = ev.slice_time(float(r.t0_s[k]), float(r.t1_s[k]))
+            assert len(raw) == i1 - i0 and lamp[raw.y.astype(int), raw.x.astype(int)].any()
+            got = source.events(i0, i1)
+            want = remove_flicker(raw, None, 4, 0.6)[0]
+            np.testing.assert_array_equal(got.x, want.x)
+            np.testing.assert_array_equal(got.t, want.t)
+            assert len(got) < len(raw) and not lamp[got.y.astype(int), got.x.astype(int)].any()
