@@ -717,8 +717,9 @@ def _check_space(parts: Path, n: int, total: int, sensor_size) -> None:
 
 
 def _finish(out: Path, parts: Path, windows: list[Window], sensor_size, attrs: dict, keep_parts: bool,
-            extra_specs: dict | None = None, progress: bool = False, desc: str = "cmax") -> None:
-    _assemble(out, parts, windows, sensor_size, attrs, extra_specs, progress, desc)
+            extra_specs: dict | None = None, progress: bool = False, desc: str = "cmax",
+            post: Callable[[Path], object] | None = None) -> None:
+    _assemble(out, parts, windows, sensor_size, attrs, extra_specs, progress, desc, post)
     if not keep_parts:
         shutil.rmtree(parts, ignore_errors=True)
 
@@ -726,7 +727,8 @@ def _finish(out: Path, parts: Path, windows: list[Window], sensor_size, attrs: d
 def run_windows(solver: Callable, source: EventSource, windows, out: str | os.PathLike, *, jobs: int = 1,
                 resume: bool = False, overwrite: bool = False, progress: bool = True, min_events: int = 1,
                 sensor_size: tuple[int, int] | None = None, attrs: dict | None = None,
-                keep_parts: bool = False, min_window_events: int = 0, lock: bool = True) -> RunReport:
+                keep_parts: bool = False, min_window_events: int = 0, lock: bool = True,
+                post: Callable[[Path], object] | None = None) -> RunReport:
     """Solve every window and write the result file ``out`` (see the module docstring).
 
     Args:
@@ -749,6 +751,10 @@ def run_windows(solver: Callable, source: EventSource, windows, out: str | os.Pa
             (see :func:`solve_window`); 0 = off. Recorded in the result's attributes (``min_window_events``)
             where it is not 0; ``attrs`` that name either with another value are refused.
         lock: hold :func:`result_lock` of ``out`` during the run; False only where the caller holds it already.
+        post: called with the assembled result file at its temporary path, before it is moved onto ``out``: a
+            second pass that rewrites the file in place (``cmax solve --smooth-velocity``), so that ``out`` never
+            holds the result without it (a run killed in the pass leaves the earlier file, or none, and the
+            parts, for a resume). Not called where a resume finds ``out`` finished already.
 
     Returns:
         a :class:`RunReport`.
@@ -828,7 +834,7 @@ def run_windows(solver: Callable, source: EventSource, windows, out: str | os.Pa
             finally:
                 executor.shutdown(wait=True, cancel_futures=True)
 
-        _finish(out, parts, windows, sensor_size, attrs, keep_parts, progress=progress, desc="cmax solve")
+        _finish(out, parts, windows, sensor_size, attrs, keep_parts, progress=progress, desc="cmax solve", post=post)
         return RunReport(out, len(windows), len(todo), len(done_ks), time.perf_counter() - start)
 
 
@@ -879,11 +885,13 @@ def run_records(record_of: Callable[[int, Window], WindowRecord], windows, out: 
 
 
 def _assemble(out: Path, parts: Path, windows: list[Window], sensor_size, attrs: dict,
-              extra_specs: dict | None = None, progress: bool = False, desc: str = "cmax") -> None:
+              extra_specs: dict | None = None, progress: bool = False, desc: str = "cmax",
+              post: Callable[[Path], object] | None = None) -> None:
     """The result file from the parts; the extra arrays as ``extra_specs`` declares them (``{name: (shape,
     dtype)}``), else as the parts hold them (their shapes must agree, dtypes are promoted). ``progress``: a bar
     (``desc``, "writing the result") of the windows written: about 10 ms a window at 260 x 346, minutes for the
-    frame windows of a long sequence, after the run's own bar has reached its end."""
+    frame windows of a long sequence, after the run's own bar has reached its end. ``post``: as
+    :func:`run_windows`' (:meth:`~cmax.result_file.ResultWriter.commit`)."""
     specs: dict = {}
     for k in range(len(windows) if extra_specs is None else 0):
         with np.load(_part_path(parts, k), allow_pickle=False) as z:
@@ -897,9 +905,14 @@ def _assemble(out: Path, parts: Path, windows: list[Window], sensor_size, attrs:
                                           f"in window {k} but {specs[name][0]} before; parts kept in {parts}")
                     else:
                         specs[name] = (arr.shape, np.result_type(specs[name][1], arr.dtype))
-    with ResultWriter(out, len(windows), sensor_size, attrs, specs if extra_specs is None else extra_specs) as writer, \
-            tqdm(total=len(windows), disable=not progress, desc=f"{desc}: writing the result", unit="window",
-                 file=sys.stderr, dynamic_ncols=True) as bar:
-        for k in range(len(windows)):
-            writer.write(k, _read_part(_part_path(parts, k)))
-            bar.update(1)
+    writer = ResultWriter(out, len(windows), sensor_size, attrs, specs if extra_specs is None else extra_specs)
+    try:
+        with tqdm(total=len(windows), disable=not progress, desc=f"{desc}: writing the result", unit="window",
+                  file=sys.stderr, dynamic_ncols=True) as bar:
+            for k in range(len(windows)):
+                writer.write(k, _read_part(_part_path(parts, k)))
+                bar.update(1)
+    except BaseException:
+        writer.abort()
+        raise
+    writer.commit(post)

@@ -51,6 +51,7 @@ import errno
 import json
 import os
 import shutil
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -378,8 +379,13 @@ class ResultWriter:
             f[name][k] = value.astype(dtype, copy=False)
         self._written[k] = True
 
-    def commit(self) -> Path:
-        """Close the temporary file and move it into place. Every window must have been written."""
+    def commit(self, post: Callable[[Path], object] | None = None) -> Path:
+        """Close the temporary file and move it into place. Every window must have been written.
+
+        ``post``: called with the closed temporary file before the move, for a second pass that rewrites it in
+        place (:func:`update_result` of that path: ``cmax solve --smooth-velocity``), so that the file is never
+        seen at its place without it; where ``post`` raises (or the process is killed in it) the temporary file
+        is dropped and the earlier file at the place, if any, is untouched."""
         if not self._written.all():
             missing = np.flatnonzero(~self._written)
             self.abort()
@@ -393,6 +399,8 @@ class ResultWriter:
                 raise OSError(errno.ENOSPC, f"No space left on device (or quota) writing {self.path}") from exc
             raise
         try:
+            if post is not None:
+                post(self._tmp)
             commit_temp(self._tmp, self.path)  # flushed to the disk first: a power loss leaves no empty result
         except BaseException:
             self.abort()

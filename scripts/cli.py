@@ -1159,25 +1159,35 @@ def _run_solve(args) -> int:
         attrs["smooth_velocity_requested_s"] = float(args.smooth_velocity)
         if args.smooth_refine:
             attrs["smooth_refine_requested"] = True
+    smoothed = []
+
+    def smooth(path: Path) -> None:
+        """The smoothing pass, on the assembled result at its temporary path (run_windows' ``post``: --out never
+        holds the result without it, which a run killed between the two writes had left there) or, where a resume
+        finds the result finished, on --out (a file of a run killed there before)."""
+        from cmax.velocity_smoothing import smooth_result_velocities
+
+        smoothed.append(path)
+        if "linear_velocity" in read_result(path, load_flow=False, extras=("linear_velocity",)).extras:
+            refine = (_NeighbourRefiner(solver, source, windows, path, int(args.min_window_events))
+                      if args.smooth_refine else None)
+            try:
+                smooth_result_velocities(path, args.smooth_velocity, refine=refine,
+                                         progress=not args.no_progress, jobs=args.jobs)
+            except ValueError as exc:
+                raise CliError(str(exc).replace(str(path), str(args.out))) from exc
+        else:
+            print("cmax: note: no window has a linear velocity (none was solved): nothing to smooth",
+                  file=sys.stderr)
+
     with result_lock(args.out):  # one run writes the result: its solve and its smoothing (a second write)
         report = run_windows(solver, source, windows, args.out, jobs=args.jobs, resume=args.resume,
                              overwrite=args.overwrite, progress=not args.no_progress,
                              min_events=min_events, attrs=attrs,
-                             min_window_events=int(args.min_window_events), lock=False)
-        if args.smooth_velocity is not None:
-            from cmax.velocity_smoothing import smooth_result_velocities
-
-            if "linear_velocity" in read_result(report.path, load_flow=False, extras=("linear_velocity",)).extras:
-                refine = (_NeighbourRefiner(solver, source, windows, report.path, int(args.min_window_events))
-                          if args.smooth_refine else None)
-                try:
-                    smooth_result_velocities(report.path, args.smooth_velocity, refine=refine,
-                                             progress=not args.no_progress, jobs=args.jobs)
-                except ValueError as exc:
-                    raise CliError(str(exc)) from exc
-            else:
-                print("cmax: note: no window has a linear velocity (none was solved): nothing to smooth",
-                      file=sys.stderr)
+                             min_window_events=int(args.min_window_events), lock=False,
+                             post=smooth if args.smooth_velocity is not None else None)
+        if args.smooth_velocity is not None and not smoothed:
+            smooth(report.path)
     # (the flows not read: --figure reads the few windows it draws, not every window's dense flow at once, 0.72 MB
     # each at 260 x 346: 13 GB for a 10-minute sequence's frame windows)
     result = read_result(report.path, load_flow=False, extras=("patch_flow_px_per_s",))  # (nor the dense extras)

@@ -4,8 +4,12 @@ from __future__ import annotations
 
 import json
 import re
+import signal
+import subprocess
+import sys
 from pathlib import Path
 
+import h5py
 import numpy as np
 import pytest
 
@@ -149,9 +153,9 @@ def test_the_velocities_are_smoothed_while_the_result_is_locked(sim, tmp_path, c
     seen = []
     real = cmax.velocity_smoothing.smooth_result_velocities
 
-    def smoothing(path, *args, **kwargs):  # what another run starting now would find
+    def smoothing(path, *args, **kwargs):  # what another run on --out starting now would find
         try:
-            with result_lock(path):
+            with result_lock(out):
                 seen.append("free")
         except ResultInUseError:
             seen.append("locked")
@@ -168,6 +172,53 @@ def test_the_velocities_are_smoothed_while_the_result_is_locked(sim, tmp_path, c
         rc, _, err = cli(capsys, "solve", sim["data"], "--out", out, "--method", "egomotion", "--calib",
                          sim["camchain"], "--no-progress", "--frame-step", 6, "--smooth-velocity", 0.5, "--resume")
     assert rc == 2 and err.startswith(f"cmax: error: {out}: another run is writing this result file (process "), err
+
+
+# `cmax solve` killed outright (SIGKILL: no handler, no clean-up) as it starts to smooth the velocities
+_KILLED_AS_IT_SMOOTHS = """
+import os, signal, sys
+import cmax.velocity_smoothing
+def killed(*args, **kwargs):
+    os.kill(os.getpid(), signal.SIGKILL)
+cmax.velocity_smoothing.smooth_result_velocities = killed
+from scripts.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def test_a_run_killed_while_it_smooths_leaves_no_unsmoothed_result(sim, tmp_path, capsys):
+    """cmax solve --smooth-velocity moved the unsmoothed result onto --out and then rewrote it: a run killed in
+    between left a whole result file without its smoothing (its settings asking for it), which cmax evaluate
+    scored as the run's; an --overwrite killed there had replaced the earlier result with it. The result is
+    smoothed before it is moved into place: a killed run leaves the earlier file (or none) and its parts, from
+    which --resume makes what an uninterrupted run makes."""
+    root = Path(__file__).resolve().parents[2]
+    argv = ["solve", str(sim["data"]), "--method", "egomotion", "--calib", str(sim["camchain"]), "--no-progress",
+            "--frame-step", "6", "--smooth-velocity", "0.5"]
+    whole = tmp_path / "whole.h5"
+    rc, _, err = cli(capsys, *argv, "--out", whole)
+    assert rc == 0, err
+    earlier = tmp_path / "earlier.h5"
+    rc, _, err = cli(capsys, *argv[:-1], "0.25", "--out", earlier)
+    assert rc == 0, err
+    earlier_bytes = earlier.read_bytes()
+    for out, again in ((tmp_path / "fresh.h5", ()), (earlier, ("--overwrite",))):
+        done = subprocess.run([sys.executable, "-c", _KILLED_AS_IT_SMOOTHS, *argv, "--out", str(out), *again],
+                              cwd=root, capture_output=True, text=True, timeout=300)
+        assert done.returncode == -signal.SIGKILL, done.stderr
+        if out == earlier:
+            assert out.read_bytes() == earlier_bytes  # the earlier result, whole and untouched
+        else:
+            assert not out.exists()
+        assert (out.parent / (out.name + ".parts")).is_dir()  # the solved windows are kept
+        rc, _, err = cli(capsys, *argv, "--out", out, "--resume")
+        assert rc == 0, err
+        with h5py.File(out, "r") as got, h5py.File(whole, "r") as want:
+            assert sorted(got) == sorted(want)
+            for key in want:
+                if key != "seconds":  # (the solver's wall time)
+                    np.testing.assert_array_equal(got[key][()], want[key][()], err_msg=key)
+            assert got.attrs["attrs_json"] == want.attrs["attrs_json"]
 
 
 @pytest.mark.parametrize("extra", [(), ("--stereo-depth-sampling", "reference", "--min-window-events", 4000)])
