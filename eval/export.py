@@ -21,7 +21,8 @@
   (:mod:`eval.dsec_flow`). DSEC's GT is on the rectified image and MVSEC's ``flow_dist`` on the raw grid, so the
   flow is written only for a calibration whose rectification moves no pixel (the simulator's pinhole).
 
-The events are read and written a chunk at a time, each output file atomically (whole or not there). Times in
+The events are read and written a chunk at a time, into a temporary folder whose files are moved into place together
+at the end (:func:`convert`: a killed conversion leaves the earlier one whole, or none). Times in
 ``events.h5`` are rounded to the microsecond, DSEC's resolution; ``events.txt`` keeps nanoseconds.
 """
 
@@ -273,12 +274,57 @@ def convert(data_path, fmt: str, out, gt_path=None, calib=None, camera: str = "l
             progress: bool = False) -> list[Path]:
     """``cmax convert``'s work: :func:`export_ecd` (``out`` a folder) or :func:`export_dsec` (``out`` the
     ``events.h5``, or a folder to hold one; with ``calib`` its ``rectify_map.h5``, with ``gt_path`` the ``flow``
-    folder beside it: module docstring). ``progress``: bars on stderr of the events and the flow PNGs written."""
+    folder beside it: module docstring). ``progress``: bars on stderr of the events and the flow PNGs written.
+
+    The files are written into a temporary folder (``.NAME.PID-HOST.XXXXXXXX.tmp``, :mod:`cmax.atomic`) of the
+    folder that holds them and moved into place together at the end (a Ctrl-C waits for the moves): a conversion
+    killed or failed midway leaves the earlier one's files (or none), not the new events beside the earlier
+    calibration or GT. A killed run's temporary folder is removed by a later run into that folder."""
+    import os
+    import shutil
+    import tempfile
+
+    from cmax import interrupts
+    from cmax.atomic import fsync_path, sweep_once, temp_prefix
+
     if fmt not in EXPORT_FORMATS:
         raise ExportError(f"unknown layout {fmt!r}; one of {EXPORT_FORMATS}")
+    out = Path(out)
+    folder = out if fmt == "ecd" or out.suffix.lower() not in (".h5", ".hdf5") else out.parent
+    made = [p for p in (folder, *folder.parents) if not p.exists()]
+    folder.mkdir(parents=True, exist_ok=True)
+    sweep_once(folder)  # (the temporary folders of killed runs)
+    stage = Path(tempfile.mkdtemp(prefix=temp_prefix(folder.name or "convert"), suffix=".tmp", dir=folder))
+    try:
+        staged = _convert(data_path, fmt, stage if folder == out else stage / out.name, gt_path, calib, camera,
+                          progress)
+        written = [folder / p.relative_to(stage) for p in staged]
+        with interrupts.deferred():
+            for src, dst in zip(staged, written, strict=True):
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                os.replace(src, dst)
+            pngs = {dst for dst in written if dst.suffix == ".png"}  # (DSEC's flow GT)
+            for stale in sorted(set(next(iter(pngs)).parent.glob("*.png")) - pngs) if pngs else ():
+                stale.unlink()  # an earlier, longer GT's (--overwrite): the PNGs and the timestamps stay paired
+            for place in {dst.parent for dst in written}:  # the moves reach the disk (cmax.atomic's rule)
+                fsync_path(place, folder=True)
+        return written
+    except BaseException:
+        shutil.rmtree(stage, ignore_errors=True)
+        for path in made:  # (a refused or failed conversion leaves no new, empty folder)
+            try:
+                path.rmdir()
+            except OSError:
+                break
+        raise
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+
+
+def _convert(data_path, fmt: str, out: Path, gt_path, calib, camera: str, progress: bool) -> list[Path]:
+    """:func:`convert`'s writes, into ``out`` (the temporary folder, or the events.h5 in it)."""
     if fmt == "ecd":
         return export_ecd(data_path, out, gt_path, calib, camera, progress)
-    out = Path(out)
     events = out / "events.h5" if out.suffix.lower() not in (".h5", ".hdf5") else out
     maps = None
     if gt_path is not None or calib is not None:  # (checked before anything is written)

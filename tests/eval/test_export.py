@@ -271,3 +271,50 @@ def test_a_conversion_over_an_earlier_one_leaves_none_of_its_files(sim, tmp_path
     assert main(["convert", str(sim["data"]), "--to", "dsec", "--out", str(seq / "events.h5"), *full,
                  "--overwrite"]) == 0
     assert "removed" not in capsys.readouterr().err and (seq / "rectify_map.h5").is_file()
+
+
+# `cmax convert` killed outright (SIGKILL) once its first file (events.txt; events.h5) is written whole: as it reads
+# the IMU for imu.txt (ECD) or starts rectify_map.h5 (DSEC)
+_KILLED_AFTER_THE_EVENTS = """
+import os, signal, sys
+import eval.export
+def killed(*args, **kwargs):
+    os.kill(os.getpid(), signal.SIGKILL)
+eval.export.MvsecData.imu = eval.export.export_rectify_map = killed
+from scripts.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+@pytest.mark.parametrize("to", ["ecd", "dsec"])
+def test_a_conversion_killed_midway_leaves_the_earlier_one_whole(sim, tmp_path, capsys, to):
+    """cmax convert --overwrite wrote each file of the layout in place as it went: one killed midway left the new
+    events beside the earlier conversion's calib.txt and groundtruth.txt (ECD), or rectify_map.h5 and flow GT
+    (DSEC), each file whole, to be read together (and a first conversion killed so left the events alone). The
+    files are written into a temporary folder beside them and moved in together at the end: a killed run leaves
+    the earlier conversion (or none) and a temporary the next run into the folder removes."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    out = tmp_path / "out"
+    full = ["--gt", str(sim["gt"]), "--calib", str(sim["calib_dir"])]
+    assert main(["convert", str(sim["data"]), "--to", to, "--out", str(out), *full, "--camera", "left"]) == 0
+    earlier = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    argv = ["convert", str(sim["data"]), "--to", to, "--out", str(out), "--calib", str(sim["calib_dir"]),
+            "--camera", "right", "--overwrite"]
+    root = Path(__file__).resolve().parents[2]
+    done = subprocess.run([sys.executable, "-c", _KILLED_AFTER_THE_EVENTS, *argv], cwd=root, capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == -9, done.stderr
+    left = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file() and ".tmp" not in str(p)}
+    assert left == earlier  # the earlier conversion, whole, and nothing of the new one in its place
+    capsys.readouterr()
+    assert main(argv) == 0
+    with MvsecData(sim["data"], "right") as d:
+        n = d.num_events
+    if to == "ecd":
+        assert len(load_txt(out / "events.txt")) == n
+    else:
+        with DsecEvents(out / "events.h5") as ev:
+            assert ev.num_events == n
