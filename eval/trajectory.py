@@ -72,6 +72,10 @@ def trajectory_from_result(result_path: str | os.PathLike, gt_path: str | os.Pat
         if check_names else None
     if problem:
         raise ValueError(f"{result_path}: {problem}")
+    camera = res.attrs.get("camera")
+    if isinstance(camera, str) and camera != "left":  # (as cmax evaluate refuses a camera other than the scored one)
+        raise ValueError(f"{result_path}: solved on the {camera} camera (attribute camera), but the GT trajectory is "
+                         "the left camera's (davis/left/pose): chain a result of the left camera")
     for key in ("angular_velocity_rad_per_s", "linear_velocity"):
         if key not in res.extras:
             raise ValueError(f"{result_path}: {key}: missing key (a trajectory needs an egomotion result)")

@@ -313,3 +313,16 @@ def test_a_monocular_result_chained_as_metric_is_warned_of(seq, tmp_path):
         trajectory_from_result(mono, seq["gt"], scale="gt")
         trajectory_from_result(_gt_result(seq, tmp_path / "metric.h5", attrs={"linear_velocity_unit": "m/s"}),
                                seq["gt"])
+
+
+def test_a_result_of_the_right_camera_is_refused(seq, tmp_path):
+    """The GT trajectory is davis/left/pose, the left camera's: a right camera's velocities (its own frame, a
+    baseline away) were chained against it without a word; refused, as cmax evaluate refuses a camera other than
+    the one it scores, and a left camera's result is chained as before."""
+    right = _gt_result(seq, tmp_path / "right.h5", attrs={"camera": "right"})
+    with pytest.raises(ValueError, match=r"right\.h5: solved on the right camera .* the left camera's "
+                                         r"\(davis/left/pose\)"):
+        trajectory_from_result(right, seq["gt"])
+    gt_xyz, est_xyz, _ = trajectory_from_result(_gt_result(seq, tmp_path / "left.h5", attrs={"camera": "left"}),
+                                                seq["gt"])
+    assert est_xyz.shape == gt_xyz.shape and est_xyz.shape[0] > 1
