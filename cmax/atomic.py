@@ -29,7 +29,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 __all__ = ["DISK_FULL", "NO_FSYNC", "STALE_AFTER_S", "atomic_path", "commit_temp", "discard_temp", "free_bytes",
-           "fsync_path", "host_tag", "make_temp", "read_only", "refuse_read_only", "remove_stale_temps",
+           "file_sha256", "fsync_path", "host_tag", "make_temp", "read_only", "refuse_read_only", "remove_stale_temps",
            "require_free", "sweep_once", "temp_prefix", "write_text_atomic"]
 
 
@@ -274,3 +274,13 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
     with atomic_path(path) as tmp:
         tmp.write_text(text, encoding="utf-8")
     return Path(path)
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """Hex SHA-256 of a file's bytes, read a MiB at a time (a checkpoint's identity in a result's attributes; a
+    calibration's, :func:`eval.calibration.calibration_fingerprint`)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()

@@ -42,6 +42,7 @@ from cmax.events import Events, _number, _whole_size
 
 __all__ = [
     "CalibrationError",
+    "calibration_fingerprint",
     "CameraCalibration",
     "DISTORTION_MODELS",
     "is_calib_txt",
@@ -808,6 +809,18 @@ def calibration_maps(camchain, need_right: bool = True, sensor_size=None) -> Rec
         raise CalibrationError(f"{folder}: {scene}_right_x_map.txt: missing (the right camera's events are "
                                "rectified too)")
     return maps
+
+
+def calibration_fingerprint(calib) -> list[list[str]]:
+    """``[[name, sha256], ...]`` of the files a calibration ``calib`` (a camchain YAML, a calib.txt, or a folder
+    holding one: :func:`find_camchain`) is read from: the file itself and the rectification map files beside it
+    (``*_map.txt``, small files). What a resume compares where a calibration may have been edited at the same path
+    (``cmax train``'s ``calib``, ``cmax solve --calib``'s ``calibration_files``). Raises what
+    :func:`find_camchain` raises, or an OSError."""
+    from cmax.atomic import file_sha256
+
+    camchain = find_camchain(calib)
+    return [[f.name, file_sha256(f)] for f in [camchain, *sorted(camchain.parent.glob("*_map.txt"))]]
 
 
 def has_calibration_maps(camchain) -> bool:

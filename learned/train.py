@@ -99,7 +99,7 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 from tqdm import tqdm
 
 from cmax import interrupts
-from cmax.atomic import atomic_path, free_bytes, write_text_atomic
+from cmax.atomic import atomic_path, file_sha256, free_bytes, write_text_atomic
 from cmax.locks import exclusive_lock
 
 try:
@@ -739,16 +739,6 @@ def resolve_paths(value):
     return str(Path(value).resolve())
 
 
-def file_sha256(path: str | os.PathLike) -> str:
-    """Hex SHA-256 of a file's bytes (a checkpoint's identity in a result's attributes; a calibration's in
-    :func:`path_fingerprint`)."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 def path_fingerprint(key: str, value) -> list | None:
     """What a resume compares of a path field where the path itself changed (the run's files moved), or
     None where a file is missing: for ``calib``, the name and sha256 of its camchain YAML and of the
@@ -763,13 +753,12 @@ def path_fingerprint(key: str, value) -> list | None:
             return None
         return [[Path(f).name, file_sha256(f)] for f in maps]
     if key == "calib":
-        from eval.calibration import find_camchain
+        from eval.calibration import calibration_fingerprint
 
         try:
-            camchain = find_camchain(value)
+            return calibration_fingerprint(value)
         except (ValueError, OSError):
             return None
-        return [[f.name, file_sha256(f)] for f in [camchain, *sorted(camchain.parent.glob("*_map.txt"))]]
     files = list(value) if isinstance(value, (list, tuple)) else [value]
     if not all(Path(f).is_file() for f in files):
         return None

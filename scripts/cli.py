@@ -429,6 +429,7 @@ def _egomotion_solver(args, source, config=None):
     from cmax.stereo import StereoEgomotionSolver
     from eval.calibration import (
         CalibrationError,
+        calibration_fingerprint,
         covering_canvas,
         is_calib_txt,
         raw_depth_ratio,
@@ -476,7 +477,10 @@ def _egomotion_solver(args, source, config=None):
 
         cam = on_canvas(cam)
         config = _solver_config(args) if config is None else config
-        attrs = {"solver": config.to_attrs(), "calibration_file": str(path.resolve())}
+        # (the files' contents too: a resume of a run whose calibration was edited in place is refused, as
+        # cmax train's; the path alone let the finished windows and the new ones differ in camera)
+        attrs = {"solver": config.to_attrs(), "calibration_file": str(path.resolve()),
+                 "calibration_files": calibration_fingerprint(path)}
         gyro, estimate = _gyro_rotation(args, source, calib, camera_name) if args.gyro else (None, {})
         if gyro is not None:
             where = ({"imu_file": str(Path(args.imu).resolve())} if getattr(args, "imu", None) is not None

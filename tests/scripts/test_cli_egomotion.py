@@ -1243,3 +1243,33 @@ def test_a_flow_start_patch_larger_than_the_sensor_is_refused(sim, tmp_path, cap
         rc, _, err = cli(capsys, "solve", sim["data"], "--out", out, "--method", "egomotion", "--calib",
                          sim["camchain"], "--no-progress", "--frame-step", 8, "--overwrite", *extra)
         assert rc == 0, err
+
+
+def test_a_resume_after_the_calibration_was_edited_in_place_is_refused(sim, tmp_path, capsys):
+    """The result recorded its calibration by path only (calibration_file): a --resume after the camchain YAML
+    was edited in place found the run finished (or went on from its parts) with the windows of the old camera
+    beside those of the new one, without a word. The files' contents are recorded (calibration_files, as cmax
+    train compares its calib), so the resume is refused naming them; an unedited one resumes as before."""
+    import shutil
+
+    calib = tmp_path / "calib"
+    shutil.copytree(sim["calib_dir"], calib)
+    out = tmp_path / "rot.h5"
+    argv = ("solve", sim["data"], "--out", out, "--method", "rotation", "--calib", calib, "--no-progress",
+            "--frame-step", 4)
+    rc, _, err = cli(capsys, *argv)
+    assert rc == 0, err
+    files = read_result(out, load_flow=False).attrs["calibration_files"]
+    assert [name for name, _ in files][0] == Path(sim["camchain"]).name and all(len(h) == 64 for _, h in files)
+    before = out.read_bytes()
+    rc, _, err = cli(capsys, *argv, "--resume")
+    assert rc == 0, err
+    assert out.read_bytes() == before
+    yaml = calib / Path(sim["camchain"]).name
+    text = yaml.read_text()
+    fx = re.search(r"intrinsics: \[([0-9.]+),", text).group(1)
+    yaml.write_text(text.replace(fx, repr(float(fx) * 1.05)))
+    rc, _, err = cli(capsys, *argv, "--resume")
+    assert rc != 0
+    assert "made with other windows or settings" in err and "calibration_files" in err
+    assert out.read_bytes() == before
