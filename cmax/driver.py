@@ -663,6 +663,8 @@ def _open_parts(out: Path, windows: list[Window], sensor_size, attrs: dict, resu
             raise DriverError(f"{out} exists and was made with other windows or settings (differences: "
                               f"{_mismatch(old, new)}); use overwrite (`{command} --overwrite`)")
 
+    if parts.is_dir() and not manifest_path.exists() and not any(parts.iterdir()):
+        parts.rmdir()  # (a run killed between making the folder and writing its manifest: nothing to resume)
     if parts.exists():
         if overwrite:
             shutil.rmtree(parts)

@@ -266,6 +266,29 @@ def test_resume_after_interrupt_redoes_nothing_and_equals_uninterrupted(tmp_path
     assert report.computed == 0 and report.reused == 10 and _calls(log) == []
 
 
+def test_an_empty_parts_folder_without_its_manifest_is_started_afresh(tmp_path):
+    """A run killed between making RESULT.h5.parts/ and writing its manifest.json (milliseconds) left an empty
+    folder that --resume refused as unreadable ("cannot read ...; use overwrite") and a plain rerun as an
+    unfinished run. Holding nothing, it is removed and the run starts afresh, either way; a folder that holds
+    anything is still refused."""
+    ev = _events()
+    windows = windows_by_time(ev, 0.02)
+    source = InMemorySource(ev)
+    run_windows(fake_solver, source, windows, tmp_path / "ref.h5", progress=False)
+    for i, resume in enumerate((True, False)):
+        out = tmp_path / f"r{i}.h5"
+        parts_dir_for(out).mkdir()
+        report = run_windows(fake_solver, source, windows, out, resume=resume, progress=False)
+        assert report.computed == len(windows) and report.reused == 0
+        _assert_same_files(out, tmp_path / "ref.h5")
+        assert not parts_dir_for(out).exists()
+    out = tmp_path / "r2.h5"
+    parts_dir_for(out).mkdir()
+    (parts_dir_for(out) / "0000000.npz").write_bytes(b"a part of some run")
+    with pytest.raises(DriverError, match=r"manifest\.json: cannot read"):
+        run_windows(fake_solver, source, windows, out, resume=True, progress=False)
+
+
 def test_a_run_the_disk_cannot_hold_is_refused_before_the_first_window(tmp_path, monkeypatch):
     import shutil
 
