@@ -706,3 +706,71 @@ def test_pose_at_refuses_a_float32_time_of_an_absolute_clock():
     assert pose_at(ts, T, 1.5e9 + 63.5)[0, 3] == pytest.approx(63.5)
     with pytest.raises(MetricsError, match=r"^t_s = 1500000000\.0 is float32, whose values are 128 s apart there"):
         pose_at(ts, T, np.float32(1.5e9 + 63.5))
+
+
+# ------------------------------------------------------------- mutation-testing additions (rmut2)
+
+def test_endpoint_error_by_hand_per_component():
+    """Each component's difference enters its own square (a v error read against gt's u passed every test)."""
+    pred = np.array([[[4.0, 0.0]], [[5.0, -2.0]]])  # (2, 1, 2): u row, v row
+    gt = np.array([[[1.0, 0.0]], [[1.0, 3.0]]])
+    np.testing.assert_array_equal(endpoint_error(pred, gt), [[5.0, 5.0]])  # (3, 4) -> 5; (0, -5) -> 5
+
+
+def test_event_count_image_drops_events_that_round_onto_the_width():
+    """x that rounds to w (the column past the last) is outside the sensor: counted as x < w, not x <= w, where it
+    landed on the next row's first pixel (or past the image)."""
+    c = event_count_image(np.array([3.6, 4.0, 1.0]), np.array([0.0, 0.0, 1.6]), (2, 4))
+    expected = np.zeros((2, 4), int)  # (y 1.6 rounds to row 2: outside as well)
+    np.testing.assert_array_equal(c, expected)
+    c = event_count_image(np.array([3.4]), np.array([1.4]), (2, 4))
+    assert c[1, 3] == 1 and c.sum() == 1
+
+
+def test_uint8_event_mask_peak_includes_the_crops_hood_rows_outdoor():
+    """EV-FlowNet's network input is the whole 256 x 256 crop, hood rows included: the uint8 mask's peak is over the
+    crop whether or not the sequence is outdoor (the hood is dropped from the scored pixels, not from the input)."""
+    pts = [(50, 100, (1.0, 1.0), (1.0, 0.0), 3), (51, 100, (1.0, 1.0), (2.0, 0.0), 4)]
+    pred, gt, counts = case(pts)
+    counts[200, 100] = 1000  # frame row 200: crop row 198, in the hood (crop rows >= 190), inside the crop
+    evf = get_protocol("evflownet", event_mask="uint8")
+    # uint8(3 * 255 / 1000) = 0: dropped; uint8(4 * 255 / 1000) = 1: kept
+    r = flow_error(pred, gt, counts, evf, outdoor=True)
+    assert r["n_pixels"] == 1 and r["aee"] == pytest.approx(2.0)
+    assert flow_error(pred, gt, counts, evf, outdoor=False)["n_pixels"] == 1
+
+
+def test_relative_outlier_rule_boundary_is_strict():
+    """``EE > 5 % of |gt|`` is strict: EE exactly 5 % of |gt| (and > 3 px) is no outlier."""
+    pts = [(50, 100, (100.0, 0.0), (5.0, 0.0), 1),  # EE 5 == 0.05 * 100: not an outlier
+           (51, 100, (100.0, 0.0), (5.5, 0.0), 1)]  # EE 5.5 > 5: outlier
+    pred, gt, counts = case(pts)
+    r = flow_error(pred, gt, counts, get_protocol("standard", outlier="ee_gt_3_and_rel"), outdoor=False)
+    assert r["outlier_pct"] == pytest.approx(50.0)
+
+
+def test_zero_flow_reference_by_hand():
+    """zero_flow_aee is the mean |gt| over the scored pixels and zero_flow_outlier_pct zero flow's outlier share
+    under each rule (nothing checked the reference's numbers)."""
+    pts = [(50, 100, (3.0, 4.0), (0.0, 0.0), 1),  # |gt| 5
+           (51, 100, (1.0, 0.0), (0.0, 0.0), 1),  # |gt| 1
+           (52, 100, (0.0, 3.0), (0.0, 0.0), 1),  # |gt| 3 (exactly the threshold)
+           (53, 100, (60.0, 80.0), (0.0, 0.0), 1)]  # |gt| 100
+    pred, gt, counts = case(pts)
+    r = flow_error(pred, gt, counts, STD, outdoor=False)
+    assert r["zero_flow_aee"] == pytest.approx((5 + 1 + 3 + 100) / 4)  # (the median is 4)
+    assert r["zero_flow_outlier_pct"] == pytest.approx(50.0)  # |gt| > 3: 5, 100
+    r = flow_error(pred, gt, counts, EVF, outdoor=False)
+    assert r["zero_flow_outlier_pct"] == pytest.approx(100 * (1 - 1 / (4 + 1e-5)), rel=1e-12)  # |gt| < 3: 1
+    # the relative rule: |gt| > 3 and |gt| > 0.05 |gt| is |gt| > 3 for zero flow
+    rel = get_protocol("standard", outlier="ee_gt_3_and_rel")
+    assert flow_error(pred, gt, counts, rel, outdoor=False)["zero_flow_outlier_pct"] == pytest.approx(50.0)
+
+
+def test_pose_at_the_first_and_inner_stamps_is_that_pose():
+    """A query at a pose's own stamp returns that pose, the first one included (the interval found by
+    searchsorted(side="right"); "left" took the interval before the first pose there)."""
+    ts = np.array([0.0, 1.0, 2.0])
+    poses = np.stack([pose(rot([0, 0, 1], 0.1 * i), [1.0 * i, -2.0 * i, 0.5]) for i in range(3)])
+    for i in range(3):
+        np.testing.assert_allclose(pose_at(ts, poses, ts[i]), poses[i], atol=1e-12)
