@@ -95,6 +95,28 @@ def test_a_gt_pose_whose_rotation_is_no_rotation_is_named(tmp_path):
         training_statistics([a])
 
 
+
+def test_statistics_are_camera_frame_pair_means_and_pixel_means_by_hand(tmp_path):
+    """The mean velocity is the mean over pose pairs of each step in the earlier camera's frame over its time step, and
+    the mean depth is over pixels (not frames). The camera here looks along world +x (yawed 90 deg about y) and
+    moves along it, 2 m in 1 s and then 1 m in 2 s: (0, 0, (2 + 0.5) / 2) m/s in its own frame (a world-frame step,
+    without the rotation, passed every test: their GT poses did not rotate)."""
+    yaw = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])  # camera z -> world x
+    poses = np.tile(np.eye(4), (3, 1, 1))
+    poses[:, :3, :3] = yaw
+    poses[:, 0, 3] = [0.0, 2.0, 3.0]
+    d = np.full((2, H, W), np.nan)
+    d[0, 3, 4] = 10.0  # one valid pixel in frame 0, H * W at 4 m in frame 1
+    d[1] = 4.0
+    path = write_mvsec_gt(tmp_path / "rot_gt.hdf5", depth_image_rect=d, depth_image_rect_ts=np.array([0.0, 1.0]),
+                          pose=poses, pose_ts=np.array([0.0, 1.0, 3.0]), flow_dist=np.zeros((2, 2, H, W)),
+                          flow_dist_ts=np.array([0.0, 1.0]))
+    stats = training_statistics([path])
+    np.testing.assert_allclose(stats.mean_velocity_m_per_s, [0.0, 0.0, 1.25], atol=1e-12)
+    assert stats.n_pose_pairs == 2 and stats.n_depth_pixels == 1 + H * W
+    assert stats.mean_depth_m == pytest.approx((10.0 + 4.0 * H * W) / (1 + H * W), rel=1e-12)  # (frames' mean: 7)
+
+
 def test_missing_gt_is_an_error(tmp_path):
     with pytest.raises(MvsecGTError, match="at least one"):
         training_statistics([])
