@@ -514,6 +514,9 @@ def test_a_figure_that_rounds_to_zero_is_not_shown_as_zero():
     assert "A '<0.005' / '<0.05' cell: a figure that is not 0 but rounds to 0 at its column's precision." in text
     assert r"stereo & 0.23 & $<$0.05 \\" in flow_table(rows, "latex", sequences=["sim_a"], dts=[4])
     assert "rounds to 0" not in flow_table(rows[1:2], sequences=["sim_a"], dts=[4])
+    # a negative one likewise, as ">-0.005" (not "-0.00")
+    text = flow_table([FlowRow("neg", {("sim_a", 4): (-0.004, 0.0)})], sequences=["sim_a"], dts=[4])
+    assert "| dt = 4 frames | neg | >-0.005 | 0.0 |" in text
 
 
 def test_the_dsec_table_says_the_windows_of_each_cell_and_why_one_is_missing(tmp_path):
