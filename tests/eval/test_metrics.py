@@ -774,3 +774,23 @@ def test_pose_at_the_first_and_inner_stamps_is_that_pose():
     poses = np.stack([pose(rot([0, 0, 1], 0.1 * i), [1.0 * i, -2.0 * i, 0.5]) for i in range(3)])
     for i in range(3):
         np.testing.assert_allclose(pose_at(ts, poses, ts[i]), poses[i], atol=1e-12)
+
+
+def test_every_evaluated_section_is_mvsec_mds():
+    """Each sequence's section as MVSEC.md section 4 gives it (indoor_flying3's start and stop and indoor_flying1's
+    start were in no test), as the times section_time_range returns."""
+    gt_ts = 50.0 + np.arange(2000) * 0.05
+    for seq, (start, stop) in {"indoor_flying1": (60, 1340), "indoor_flying2": (140, 1500),
+                               "indoor_flying3": (100, 1711), "outdoor_day2": (30, None)}.items():
+        sec = EVALUATED_SECTIONS[seq]
+        assert (sec.kind, sec.start, sec.stop) == ("gt_frames", start, stop), seq
+        assert section_time_range(seq, gt_ts=gt_ts) == (gt_ts[start], gt_ts[-1 if stop is None else stop]), seq
+    sec = EVALUATED_SECTIONS["outdoor_day1"]
+    assert (sec.kind, sec.start, sec.stop) == ("seconds_after_first_event", 222.4, 240.4)
+
+
+def test_outdoor_is_a_name_that_starts_with_outdoor():
+    """Only MVSEC's driving sequences (outdoor_day*, outdoor_night*) drop the car hood: a name that merely holds the
+    word does not."""
+    assert is_outdoor("outdoor_night3") and is_outdoor("outdoor_day2")
+    assert not is_outdoor("sim_outdoor_driving") and not is_outdoor("indoor_flying1")
