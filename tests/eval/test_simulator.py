@@ -102,6 +102,21 @@ def test_flow_from_depth_hand_projection():
     assert np.all(flow[:, 3, 4] == 0)
 
 
+
+def test_flow_from_depth_is_zero_where_the_point_is_behind_the_camera_at_time_1():
+    """A point the camera has passed (behind it at time 1) has no GT flow (0), not its projection through the
+    centre; the points still in front are projected."""
+    cam = PinholeCamera(8, 6, 10.0, 3.5, 2.5)
+    depth = np.full(cam.shape, 3.0)
+    depth[:, :4] = 1.0  # the left half 1 m away, the right half 3 m
+    T1 = make_pose(np.eye(3), [0.0, 0.0, 2.0])  # 2 m forward: the 1 m points are behind, the 3 m ones 1 m ahead
+    flow = flow_from_depth(cam, depth, np.eye(4), T1)
+    assert np.all(flow[:, :, :4] == 0)
+    xx, yy = cam.pixel_grid()
+    np.testing.assert_allclose(flow[0, :, 4:], 2.0 * (xx[:, 4:] - cam.cx), atol=1e-12)  # Z 3 -> 1: 3x from the centre
+    np.testing.assert_allclose(flow[1, :, 4:], 2.0 * (yy[:, 4:] - cam.cy), atol=1e-12)
+
+
 def test_gt_flow_is_displacement_of_projected_points(indoor):
     r = indoor
     cam = r.rig.camera
@@ -126,6 +141,30 @@ def test_gt_flow_is_displacement_of_projected_points(indoor):
     assert np.all(r.flow_dist[i][:, ~np.isfinite(r.depth[i])] == 0)
     # and the flow is not trivially zero
     assert np.median(np.hypot(*r.flow_dist[i][:, ys, xs])) > 0.2
+
+
+
+def test_gt_starts_at_t0_and_its_depth_is_of_the_pose_at_its_own_time(indoor):
+    """The GT is at gt_rate_hz from t = 0 (``t_start_s``), and depth frame i is the scene seen from the pose at
+    ``gt_ts[i]`` (an independent ray cast): the flow test back-projects the stored depth, so a GT clock shifted by
+    one period, or the depth rendered from the next pose, passed it."""
+    r = indoor
+    cam = r.rig.camera
+    np.testing.assert_allclose(r.gt_ts, r.config.t_start_s + np.arange(len(r.gt_ts)) / r.config.gt_rate_hz,
+                               rtol=0, atol=1e-9)
+    assert r.depth.dtype == np.float32
+    rng = np.random.default_rng(1)
+    for i in (0, 3):
+        T = r.trajectory.pose(r.gt_ts[i] - r.config.t_start_s)
+        hits = 0
+        for x, y in zip(rng.integers(0, cam.width, 40), rng.integers(0, cam.height, 40), strict=True):
+            ref = _naive_depth(r.scene, cam, T, float(x), float(y))
+            if np.isnan(ref):
+                assert np.isnan(r.depth[i, y, x])
+            else:
+                hits += 1
+                assert r.depth[i, y, x] == pytest.approx(ref, rel=1e-6)
+        assert hits > 20
 
 
 def test_warping_by_gt_flow_lowers_timestamp_loss(indoor):
