@@ -1548,3 +1548,32 @@ def test_match_frame_windows_refuses_complex_times_and_a_tolerance_that_is_no_nu
             match_frame_windows(**args)
     frames, problems = match_frame_windows([0, 1], [0], [1], 1)
     assert frames.tolist() == [0] and problems == []
+
+
+def test_the_median_scale_of_a_relative_depth_is_taken_over_gt_below_the_largest_threshold(seq, tmp_path):
+    """A relative depth's per-window scale is the median GT / prediction over the event pixels with GT under 30 m
+    (the pixels it is scored on): GT beyond the range (50 m on three quarters of the frame here) does not set it.
+    A constant prediction against the 5 m quarter is then exact there; scaled by all pixels' median it was 50 m,
+    capped at 30, 25 m off (a dropped '< 30 m' passed every test, whose GT was 5 m everywhere)."""
+    import h5py
+
+    with h5py.File(seq["gt"], "r+") as f:
+        f["davis/left/depth_image_rect"][:, :, W // 4:] = 50.0
+    k = 16
+    p = make_pred(tmp_path / "rel.h5", seq["data"], 1, lambda k, t0, t1: V,
+                  attrs={"method": "toy", "inverse_depth_unit": RELATIVE_INVERSE_DEPTH_UNIT},
+                  extras={"inverse_depth": np.full((k, H, W), 0.25, np.float32)})
+    m = run(seq, p, tmp_path / "out")
+    assert m["depth_scale_aligned"] == {"10": 0.0, "20": 0.0, "30": 0.0}
+    assert m["depth_details"]["n_capped_pixels"] == 0
+
+
+def test_match_frame_windows_tolerance_is_its_own():
+    """A window whose start is off a frame time by more than ``tol_s`` (1 us by default) starts at no frame time; one
+    within it matches (a tolerance ten times as loose passed every test)."""
+    ts = np.array([0.0, 1.0, 2.0])
+    frames, problems = match_frame_windows(ts, [1.0 - 5e-6, 1.0 + 5e-7, 1.0 - 5e-7], [2.0, 2.0, 2.0], 1)
+    assert frames.tolist() == [-1, 1, 1]
+    assert len(problems) == 1 and "window 0" in problems[0] and "starts at no grayscale frame time" in problems[0]
+    frames, problems = match_frame_windows(ts, [1.0 - 5e-6], [2.0], 1, tol_s=1e-5)
+    assert frames.tolist() == [1] and problems == []
