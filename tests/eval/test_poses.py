@@ -58,6 +58,24 @@ def test_tum_poses_read_back_as_the_matrices_written(tmp_path):
     np.testing.assert_allclose(T, poses, rtol=0, atol=1e-12)
 
 
+
+def test_a_quaternion_off_unit_length_by_more_than_its_tolerance_is_refused_and_one_within_it_normalised(tmp_path):
+    """QUATERNION_NORM_TOL (1e-3): a quaternion of norm 1.002 is refused naming its line (only a norm of 2 was in a
+    test: ten times the tolerance passed); one of norm 1.0005 (a text file's rounding) is read as the unit one."""
+    from eval.poses import QUATERNION_NORM_TOL
+
+    assert QUATERNION_NORM_TOL == 1e-3
+    path = tmp_path / "groundtruth.txt"
+    path.write_text("0.0 0 0 0 0 0 0 1\n1.0 0 0 0 0 0 0 1.002\n")
+    with pytest.raises(EvaluationError, match=r"groundtruth\.txt: line 2: the quaternion \(qx qy qz qw\) has norm "
+                                              r"1\.002"):
+        read_tum_poses(path)
+    s = 1.0005 * float(np.sqrt(0.5))
+    path.write_text(f"0.0 0 0 0 0 0 0 1\n1.0 0 0 0 0 0 {s!r} {s!r}\n")
+    _, T = read_tum_poses(path)
+    np.testing.assert_allclose(T[1, :3, :3], [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-12)
+
+
 def test_evaluate_poses_scores_a_6dof_result_as_a_reference(tmp_path):
     """A camera moving at a constant body twist, its poses T(t) = T0 expm(t Xi) written as TUM: a result holding
     that twist scores ARRE and ARPE 0; one whose twist is off scores each window's angle of R_pred^T R_gt and of
