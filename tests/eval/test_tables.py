@@ -37,6 +37,31 @@ def test_published_numbers_are_the_papers():
     assert all(r.published for r in PUBLISHED_FLOW)
 
 
+
+def test_every_published_number_is_mvsec_mds():
+    """Each published figure as MVSEC.md section 6 quotes the paper (the test above checked four of the 32 flow
+    figures and none of the depth table's: a digit swapped elsewhere passed)."""
+    from eval.tables import PUBLISHED_DEPTH, PUBLISHED_EGOMOTION
+
+    seqs = ("outdoor_day1", "indoor_flying1", "indoor_flying2", "indoor_flying3")
+    doc = {"Zhu et al. 2019": {1: "0.32 / 0.0, 0.58 / 0.0, 1.02 / 4.0, 0.87 / 3.0",
+                               4: "1.30 / 9.7, 2.18 / 24.2, 3.85 / 46.8, 3.18 / 47.8"},
+           "EV-FlowNet": {1: "0.49 / 0.2, 1.03 / 2.2, 1.72 / 15.1, 1.53 / 11.9",
+                          4: "1.23 / 7.3, 2.25 / 24.7, 4.05 / 45.3, 3.45 / 39.7"}}
+    expected = {method: {(seq, dt): tuple(float(v) for v in cell.split(" / "))
+                         for dt, text in by_dt.items() for seq, cell in zip(seqs, text.split(", "), strict=True)}
+                for method, by_dt in doc.items()}
+    assert {r.method: r.results for r in PUBLISHED_FLOW} == expected
+    assert {r.method: r.results for r in PUBLISHED_EGOMOTION} == {"Zhu et al. 2019": {"outdoor_day1": (7.74, 0.00867)},
+                                                                  "SFMLearner": {"outdoor_day1": (16.27, 0.00939)}}
+    depth = {"outdoor_day1": "2.72/3.84/4.40", "outdoor_night1": "3.13/4.02/4.89", "outdoor_night2": "2.19/3.15/3.92",
+             "outdoor_night3": "2.86/4.46/5.05"}
+    assert [(r.method, r.results) for r in PUBLISHED_DEPTH] == [
+        ("Zhu et al. 2019", {seq: dict(zip((10, 20, 30), map(float, text.split("/")), strict=True))
+                             for seq, text in depth.items()})]
+    assert all(r.published for r in (*PUBLISHED_FLOW, *PUBLISHED_EGOMOTION, *PUBLISHED_DEPTH))
+
+
 def test_flow_table_markdown_layout():
     text = flow_table([ours()], "markdown", include_published=True)
     lines = text.splitlines()
