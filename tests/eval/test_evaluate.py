@@ -1577,3 +1577,24 @@ def test_match_frame_windows_tolerance_is_its_own():
     assert len(problems) == 1 and "window 0" in problems[0] and "starts at no grayscale frame time" in problems[0]
     frames, problems = match_frame_windows(ts, [1.0 - 5e-6], [2.0], 1, tol_s=1e-5)
     assert frames.tolist() == [1] and problems == []
+
+
+def test_depth_and_egomotion_are_scored_only_inside_the_evaluated_section(seq, tmp_path, monkeypatch):
+    """As the flow, a result's depth and egomotion are scored on the windows inside the evaluated section only: here
+    the windows outside it hold a depth 4 m off and the opposite rotation, and leave the figures as they are (with
+    the section's filter dropped they entered both means: no test had a section and a depth or a motion)."""
+    monkeypatch.setitem(ev_mod.EVALUATED_SECTIONS, "seq", EvaluatedSection("seq", "gt_frames", 2, 6))
+    with MvsecData(seq["data"]) as d:
+        windows = d.frame_windows(1)
+    lo, hi = seq["gt_ts"][2], seq["gt_ts"][6]
+    inside = np.array([lo <= t0 and t1 <= hi for t0, t1, *_ in windows])
+    assert 0 < inside.sum() < len(windows)
+    w, v = body_velocities(windows)
+    depth = np.where(inside[:, None, None], 5.5, 9.0) * np.ones((len(windows), H, W))
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V,
+                     extras={"depth_m": depth.astype(np.float32), "linear_velocity": v,
+                             "angular_velocity_rad_per_s": np.where(inside[:, None], w, -w)})
+    m = run(seq, pred, tmp_path / "out")
+    assert m["depth"] == {"10": pytest.approx(0.5), "20": pytest.approx(0.5), "30": pytest.approx(0.5)}
+    assert m["depth_details"]["per_threshold"]["10"]["n_frames"] == inside.sum()
+    assert m["egomotion"]["n_windows"] == inside.sum() and m["egomotion"]["arre_rad"] < 1e-6
