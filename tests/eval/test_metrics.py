@@ -794,3 +794,33 @@ def test_outdoor_is_a_name_that_starts_with_outdoor():
     word does not."""
     assert is_outdoor("outdoor_night3") and is_outdoor("outdoor_day2")
     assert not is_outdoor("sim_outdoor_driving") and not is_outdoor("indoor_flying1")
+
+
+def test_rotation_tolerances_on_both_sides():
+    """arre_rad refuses a matrix 4e-4 off a rotation (its tolerance 1e-4; float32 rounding, 1e-7, passes), and the GT
+    poses' check one scaled by 1 % (0.02 off; its tolerance GT_ROTATION_TOL 1e-2) while taking one 2.5e-3 off: the
+    tests' non-rotations were off by far more (2x, reflected), so tolerances ten times as loose passed."""
+    from eval.metrics import GT_ROTATION_TOL
+
+    assert GT_ROTATION_TOL == 1e-2
+    R = rot([1, 2, 3], 0.3)
+    with pytest.raises(MetricsError, match=r"^R_pred: 1 of 1 matrices are not rotations"):
+        arre_rad(R * (1 + 2e-4), R)
+    assert arre_rad(R * (1 + 2e-8), R) == pytest.approx(0.0, abs=1e-6)
+    scaled = np.eye(4)
+    scaled[:3, :3] = 1.01 * R
+    with pytest.raises(MetricsError, match=r"^T_w_c0: 1 of 1 matrices are not rotations"):
+        relative_pose(scaled, np.eye(4))
+    scaled[:3, :3] = (1 + 1.2e-3) * R  # (R^T R off by 2.4e-3, det by 3.6e-3)
+    np.testing.assert_allclose(relative_pose(scaled, scaled)[:3, 3], 0.0)
+
+
+def test_gt_flow_with_a_non_finite_v_component_is_not_scored():
+    """Non-finite GT in either component leaves the pixel out (only an inf u was in a test)."""
+    pts = [(50, 100, (1.0, 0.0), (1.0, 0.0), 1), (51, 100, (1.0, 2.0), (2.0, 0.0), 1)]
+    pred, gt, counts = case(pts)
+    for bad in (np.inf, np.nan):
+        gt[:, 52, 100] = (1.0, bad)
+        counts[52, 100] = 1
+        r = flow_error(pred, gt, counts, STD, outdoor=False)
+        assert r["n_pixels"] == 2 and r["aee"] == pytest.approx(1.5)
