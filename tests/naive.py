@@ -19,6 +19,7 @@ __all__ = [
     "iwe_variance_loss",
     "kb",
     "ncc_cost_volume",
+    "sample",
     "soft_census",
     "splat",
     "synthetic_constant_flow",
@@ -75,6 +76,17 @@ def splat(xw, yw, height: int, width: int, channel=None, weight=None, num_channe
         w = 1.0 if weight is None else float(weight[i])
         img[c] += w * _pixel_weights(xw[i], yw[i], height, width)
     return img
+
+
+def sample(image, xw, yw, channel=None) -> np.ndarray:
+    """Bilinear sample: sum over pixels of k_b(col - xw_i) k_b(row - yw_i) image[c_i], (N,) float64."""
+    img = np.asarray(image, dtype=np.float64)
+    img = img[None] if img.ndim == 2 else img
+    out = np.zeros(len(xw))
+    for i in range(len(xw)):
+        c = 0 if channel is None else int(channel[i])
+        out[i] = float((_pixel_weights(xw[i], yw[i], img.shape[1], img.shape[2]) * img[c]).sum())
+    return out
 
 
 def _warp(x, y, tau, u, v, tau_ref):

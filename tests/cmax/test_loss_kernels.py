@@ -110,6 +110,22 @@ def test_splat_vjp_finite_differences(seed):
     np.testing.assert_array_equal(g2x, g1x)
 
 
+@pytest.mark.parametrize("seed", [0, 1])
+def test_sample_matches_naive_and_is_the_adjoint_of_splat(seed):
+    """sample had tests of its input checks only: its values (a channel's offset, a corner's weight) against the
+    definition, and <splat(p, w), G> = <w, sample(G, p)> on two channels, points partly outside the image."""
+    x, y, _, pol, _, _ = _window(seed, n=40)
+    rng = np.random.default_rng(200 + seed)
+    image = rng.normal(size=(2, H, W))
+    got = sample(image, x, y, channel=pol)
+    np.testing.assert_allclose(got, naive.sample(image, x, y, channel=pol), rtol=1e-12, atol=1e-12)
+    assert np.any(pol == 1) and np.abs(got[pol == 1]).max() > 0.1
+    np.testing.assert_allclose(sample(image[1], x, y), naive.sample(image[1], x, y), rtol=1e-12, atol=1e-12)
+    weight = rng.uniform(-2, 2, x.size)
+    splatted = splat(x, y, (H, W), channel=pol, weight=weight, num_channels=2)
+    assert float((splatted * image).sum()) == pytest.approx(float(weight @ got), rel=1e-12, abs=1e-12)
+
+
 def test_splat_bad_input():
     with pytest.raises(ValueError, match="yw has 2 entries, expected 3"):
         splat([0, 1, 2], [0, 1], (H, W))
@@ -474,6 +490,27 @@ def test_linear_field_equals_flow_then_chain_rule():
             assert isinstance(alone, float) and alone == with_grad
 
 
+def test_linear_field_of_a_patch_grid_equals_the_general_path():
+    """A patch grid passes one (idx, wts) of four columns for u and v with v_offset = the number of patches: the
+    kernel unrolls that case (its own flow and chain rule). It gives the general loops' loss and gradient (copies
+    of the same arrays take those), the v half of the gradient included."""
+    rng = np.random.default_rng(12)
+    n, shape, patches = 1500, (40, 50), 6
+    x, y = rng.uniform(-2, 52, n), rng.uniform(-2, 42, n)
+    tau = np.sort(rng.random(n))
+    pol = rng.integers(0, 2, n).astype(np.int64)
+    idx = rng.integers(0, patches, (n, 4)).astype(np.int64)
+    wts = rng.random((n, 4))
+    wts /= wts.sum(axis=1, keepdims=True)
+    theta = rng.normal(0, 2, 2 * patches)
+    loss = TimestampLoss(shape, (0.0, 0.5, 1.0), eps=0.05, normalize=True)
+    shared = loss.linear_field(x, y, tau, pol, idx, wts, idx, wts, theta, v_offset=patches)
+    general = loss.linear_field(x, y, tau, pol, idx, wts, idx.copy(), wts.copy(), theta, v_offset=patches)
+    assert shared[0] == pytest.approx(general[0], rel=1e-12)
+    np.testing.assert_allclose(shared[1], general[1], rtol=1e-10, atol=1e-14)
+    assert np.count_nonzero(shared[1][:patches]) == patches and np.count_nonzero(shared[1][patches:]) == patches
+
+
 def test_linear_field_refuses_what_would_take_its_kernel_out_of_its_buffers():
     """Lengths, channels, index shapes and the indices' range are checked before the unchecked kernel runs
     (a channel of 10**7 wrote far outside the workspace: a segfault)."""
@@ -657,4 +694,8 @@ def test_times_in_seconds_or_microseconds_as_tau_are_refused():
         # a normalised time, and one a window's length either side of [0, 1], are taken
         call((t - t[0]) / 0.03)
         call(np.linspace(-1.0, 2.0, n))
+        # and half a window beyond that slack, either side, is refused (the bound, not only far-off clocks)
+        for tau in (np.linspace(-1.5, 1.0, n), np.linspace(0.0, 2.5, n)):
+            with pytest.raises(ValueError, match=r"^tau holds values in \["):
+                call(tau)
     assert timestamp_loss(x, y, np.linspace(-0.05, 1.05, n), pol, u, v, (H, W))[0] > 0
