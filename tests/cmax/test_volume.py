@@ -235,3 +235,40 @@ def test_bounds_that_leave_every_event_outside_the_bins_are_refused():
     assert np.abs(vol).sum() > 0
     want = naive.event_volume(ev.x, ev.y, ev.t, ev.p, 3, H, W, t0=t1 + 0.25 * span, t1=t1 + 1.25 * span)
     np.testing.assert_allclose(vol, want, rtol=1e-6, atol=1e-6)
+
+
+def test_events_whole_in_one_coordinate_only_match_naive():
+    """The kernel's two-add path is for events whole in both x and y; an event whole in x but not in y (or the
+    reverse: a rectified or warped event can be either) is bilinear in the other, through the general splat. The
+    random windows above have events whole in both or in neither, so a fast path that checked x alone passed."""
+    rng = np.random.default_rng(8)
+    n = 200
+    x = rng.uniform(0, W - 1, n)
+    y = rng.uniform(0, H - 1, n)
+    half = np.arange(n) < n // 2
+    x[half] = np.round(x[half])  # whole x, fractional y
+    y[~half] = np.round(y[~half])  # fractional x, whole y
+    ev = from_arrays(x, y, np.sort(rng.uniform(0.0, 0.05, n)), rng.choice([-1, 1], n))
+    assert np.all(ev.y[half] != np.round(ev.y[half])) and np.all(ev.x[~half] != np.round(ev.x[~half]))
+    for split in (False, True):
+        got = event_volume(ev, 4, (H, W), split_polarity=split)
+        want = naive.event_volume(ev.x, ev.y, ev.t, ev.p, 4, H, W, split_polarity=split)
+        np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-6)
+
+
+def test_the_refusal_of_bounds_is_one_bin_spacing_exactly():
+    """The bounds are refused where every event lies a whole bin spacing (t1 - t0) / (B - 1) or more outside them:
+    there its weight in the first or last bin is 0. An event 0.9 of a spacing after t1 keeps 0.1 of its weight in
+    the last bin, and is no refusal."""
+    x, y = [2.0, 3.0, 4.0], [1.0, 2.0, 3.0]
+    p = [1, -1, 1]
+    t0, t1, bins = 0.0, 4.0, 5  # a spacing of 1 s
+    for t in ([5.0, 5.0, 5.5], [-2.0, -1.5, -1.0]):  # a whole spacing (or more) after t1, before t0
+        with pytest.raises(EventsError, match="every one more than a bin outside the bounds"):
+            event_volume(from_arrays(x, y, t, p), bins, (H, W), t0_s=t0, t1_s=t1)
+    for t in ([4.9, 4.9, 4.95], [-0.95, -0.9, -0.9]):
+        ev = from_arrays(x, y, t, p)
+        vol = event_volume(ev, bins, (H, W), t0_s=t0, t1_s=t1)
+        want = naive.event_volume(ev.x, ev.y, ev.t, ev.p, bins, H, W, t0=t0, t1=t1)
+        np.testing.assert_allclose(vol, want, rtol=1e-6, atol=1e-7)
+        assert np.abs(vol).sum() > 0.1
