@@ -344,6 +344,8 @@ def test_windows_by_time():
     across = E.from_arrays(np.zeros(2), np.zeros(2), np.array([2.0**30 - 0.2, 2.0**30 + 0.2]), np.ones(2))
     with pytest.raises(EventsError, match=r"below the resolution .* at t = 1073741824.2"):
         across.windows_by_time(1.5e-7)  # fine at the start, but windows of equal bounds past 2**30
+    with pytest.raises(EventsError, match=r"below the resolution .* at t = 1073741824.2"):
+        across.windows_by_time(3e-7)  # above 2 steps of the start's times (2.4e-7), below 2 of the last's (4.8e-7)
 
 
 @pytest.mark.parametrize("seed", range(6))
@@ -415,6 +417,16 @@ def test_window_arguments_that_are_no_numbers_are_a_type_error_naming_them():
     E.check_window(ev, Fraction(0), Fraction(1, 2), (1, 1))
     with pytest.raises(TypeError, match=r"^start must be an integer, got Fraction\(1, 2\) \(Fraction\)"):
         ev.slice_index(Fraction(1, 2), 5)
+
+
+def test_check_window_allows_events_five_percent_of_the_window_outside_it():
+    """check_window takes events up to 5 % of the window's length outside its bounds (a boundary event of an index
+    convention), either side, and refuses any further out."""
+    for t in ([-0.04, 0.5, 1.0], [0.0, 0.5, 1.04]):
+        E.check_window(E.from_arrays(np.zeros(3), np.zeros(3), t, np.ones(3)), 0.0, 1.0, (1, 1))
+    for t in ([-0.06, 0.5, 1.0], [0.0, 0.5, 1.06]):
+        with pytest.raises(EventsError, match=r"^the events span \[.*\] s, outside the window \[0.0, 1.0\] s"):
+            E.check_window(E.from_arrays(np.zeros(3), np.zeros(3), t, np.ones(3)), 0.0, 1.0, (1, 1))
 
 
 def test_normalised_time():
@@ -817,3 +829,8 @@ def test_without_hot_pixels_drops_only_pixels_far_above_the_mean():
     few = E.from_arrays(np.tile(np.arange(3, dtype=np.float32), 100), np.zeros(300, np.float32),
                         np.linspace(0, 0.01, 300), np.ones(300), sensor_size=(260, 346))
     assert E.without_hot_pixels(few, 346, 50.0) is few
+    # "more than factor times the mean": a pixel of exactly factor times it stays (3 events against 1.5 a pixel)
+    exact = E.from_arrays(np.array([0, 0, 0, 1, 2, 3], np.float32), np.zeros(6, np.float32), np.linspace(0, 0.01, 6),
+                          np.ones(6), sensor_size=(260, 346))
+    assert E.without_hot_pixels(exact, 346, 2.0) is exact
+    assert len(E.without_hot_pixels(exact, 346, 1.9)) == 3
