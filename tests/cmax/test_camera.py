@@ -32,9 +32,36 @@ def test_from_calibration_reads_rectified_projection_and_baseline():
     assert 0.05 < right.baseline_m < 0.15
 
 
+def test_normalize_denormalize_hand_values_and_inverse():
+    """denormalize had no test: its y must be fy yn + cy (not cx), the inverse of normalize."""
+    xn, yn = CAM.normalize([370.0], [20.0])
+    assert xn[0] == pytest.approx(1.0) and yn[0] == pytest.approx(-0.5)
+    x, y = CAM.denormalize([1.0, -0.25], [-0.5, 2.0])
+    np.testing.assert_allclose(x, [370.0, 120.0])
+    np.testing.assert_allclose(y, [20.0, 545.0])
+    rng = np.random.default_rng(1)
+    px, py = rng.uniform(0, 346, 20), rng.uniform(0, 260, 20)
+    qx, qy = CAM.denormalize(*CAM.normalize(px, py))
+    np.testing.assert_allclose(qx, px, atol=1e-12)
+    np.testing.assert_allclose(qy, py, atol=1e-12)
+
+
+def test_from_calibration_reads_fy_and_cy_from_their_own_entries():
+    """MVSEC's rectified matrices have fx = fy, so reading fy from P[0, 0] passed the test above."""
+
+    class Calibration:
+        projection_matrix = np.array([[200.0, 0.0, 170.0, -20.0], [0.0, 210.0, 125.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
+        sensor_size = (260, 346)
+
+    cam = PinholeCamera.from_calibration(Calibration())
+    assert (cam.fx, cam.fy, cam.cx, cam.cy) == (200.0, 210.0, 170.0, 125.0)
+    assert cam.baseline_m == pytest.approx(0.1)
+
+
 def test_bad_input():
-    with pytest.raises(CameraError, match="fx, fy > 0"):
-        PinholeCamera(0.0, 1.0, 0.0, 0.0, (10, 10))
+    for fx, fy in ((0.0, 1.0), (1.0, 0.0), (1.0, -2.0), (-1.0, 1.0)):
+        with pytest.raises(CameraError, match="fx, fy > 0"):
+            PinholeCamera(fx, fy, 0.0, 0.0, (10, 10))
     with pytest.raises(CameraError, match="wrong calibration"):
         CAM.check_sensor_size((180, 240))
     CAM.check_sensor_size((260, 346))
@@ -47,8 +74,9 @@ def test_bad_input():
         turned.check_sensor_size((260, 346))
     with pytest.raises(CameraError, match="the events are 180x240: wrong calibration"):
         turned.check_sensor_size([np.int64(180), 240.0])
-    with pytest.raises(CameraError, match="Z > 0"):
-        CAM.project([[0.0, 0.0, -1.0]])
+    for z in (-1.0, 0.0, np.nan):  # (Z = 0 would be a division by zero, NaN a NaN pixel)
+        with pytest.raises(CameraError, match="Z > 0"):
+            CAM.project([[1.0, 1.0, 2.0], [0.0, 0.0, z]])
 
 
 def test_sizes_and_intrinsics_that_are_not_whole_numbers_are_refused():
