@@ -95,7 +95,7 @@ def test_a_matrix_that_is_not_a_rotation_is_refused():
 
     R, t = twist_to_pose([0.3, -0.2, 0.5], [1.0, 0.0, 0.0], 0.1)
     batch = np.stack([R, R])
-    for bad, where in ((2.0 * R, ""), (np.diag([1.0, 1.0, -1.0]), ""), (R + 1e-3, ""),
+    for bad, where in ((2.0 * R, ""), (np.diag([1.0, 1.0, -1.0]), ""), (R + 1e-3, ""), (1.0001 * R, ""),
                        (np.stack([R, 1.01 * R]), r"\[1\]")):
         with pytest.raises(ValueError, match="rot must hold rotation matrices .* rot" + where + " has R"):
             pose_to_twist(bad, np.zeros(bad.shape[:-1]), 0.1)
@@ -167,4 +167,22 @@ def test_the_pose_just_above_the_series_keeps_its_digits(angle):
         np.testing.assert_allclose(R, R0, rtol=0, atol=4e-16)
         np.testing.assert_allclose(t, t0, rtol=0, atol=2e-15)
         w2, v2 = pose_to_twist(R0, t0, 1.0)
+        np.testing.assert_allclose(v2, v, rtol=0, atol=2e-15)
+
+
+@pytest.mark.parametrize("angle", [1e-6, 5e-5, 9.999e-5])
+def test_the_pose_on_the_series_side_keeps_its_digits(angle):
+    """Below 1e-4 rad the coefficients are their series, 1 - a^2 / 6 and 1 / 2 - a^2 / 24: to the matrix
+    exponential's digits, as just above (without its a^2 terms, R was 2e-13 off at 1e-4 rad, t 4e-14)."""
+    rng = np.random.default_rng(12)
+    for _ in range(20):
+        n = rng.normal(size=3)
+        w = n / np.linalg.norm(n) * angle
+        v = rng.normal(size=3)
+        R, t = twist_to_pose(w, v, 1.0)
+        R0, t0 = naive_pose(w, v, 1.0)
+        np.testing.assert_allclose(R, R0, rtol=0, atol=4e-16)
+        np.testing.assert_allclose(t, t0, rtol=0, atol=2e-15)
+        w2, v2 = pose_to_twist(R0, t0, 1.0)
+        np.testing.assert_allclose(w2, w, rtol=0, atol=1e-17)
         np.testing.assert_allclose(v2, v, rtol=0, atol=2e-15)
