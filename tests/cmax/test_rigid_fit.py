@@ -58,6 +58,34 @@ def test_noisy_forward_motion_and_weights():
     assert _angle_deg(fit_rigid_to_flow(CAM, x, y, du2, dv).direction, d) > _angle_deg(fit2.direction, d)
 
 
+def test_the_sign_and_the_rms_are_weighted():
+    """``d`` and ``-d`` fit alike; the sign is the one that puts most of the *weight* in front of the camera, and
+    ``rms`` is the weighted RMS of the residual ``f - rho A d - B w``. Here 60 points of weight 0.01 have their
+    flow along the translation reversed (a negative inverse depth: most points by count) and 40 of weight 1 have
+    it as it is; with noise, so that the residual is no zero."""
+    rng = np.random.default_rng(9)
+    n = 100
+    x = rng.uniform(0, SHAPE[1] - 1, n)
+    y = rng.uniform(0, SHAPE[0] - 1, n)
+    w = np.array([0.004, -0.006, 0.002])
+    d = np.array([0.3, -0.2, 1.0]) / np.linalg.norm([0.3, -0.2, 1.0])
+    rho = rng.uniform(0.01, 0.05, n)
+    light = np.arange(n) < 60
+    rho[light] *= -1.0
+    du, dv = _field(w, d, rho, x, y)
+    du, dv = du + rng.normal(0, 0.05, n), dv + rng.normal(0, 0.05, n)
+    weights = np.where(light, 0.01, 1.0)
+    fit = fit_rigid_to_flow(CAM, x, y, du, dv, weights)
+    assert _angle_deg(fit.direction, d) < 2.0
+    assert np.all(fit.inverse_depth[~light] > 0) and np.mean(fit.inverse_depth[light] < 0) > 0.9
+    bu, bv = rotation_basis(CAM, x, y)
+    au, av = translation_basis(CAM, x, y)
+    ru = du - fit.inverse_depth * (au @ fit.direction) - bu @ fit.omega
+    rv = dv - fit.inverse_depth * (av @ fit.direction) - bv @ fit.omega
+    assert fit.rms == pytest.approx(np.sqrt(np.sum(weights * (ru ** 2 + rv ** 2)) / weights.sum()), rel=1e-6)
+    assert fit.rms > 0.01
+
+
 @pytest.mark.parametrize("kwargs,match", [
     (dict(n=5), "at least 6"),
     (dict(weights=-1.0), "weights"),
