@@ -181,6 +181,12 @@ def test_iwe_contrast_is_highest_at_the_true_flow():
 
     best = c(u0, v0)
     assert best > 1.2 * c(0.0, 0.0)
+    # its value: the variance of the Gaussian IWE of the events warped to tau_ref (a factor on it passed above)
+    k = 60
+    for tau_ref, sigma in ((0.5, 1.0), (0.0, 1.5)):
+        xw, yw = naive._warp(xi[:k], yi[:k], tau[:k], np.full(k, u0), np.full(k, v0), tau_ref)
+        got = iwe_contrast(xi[:k], yi[:k], tau[:k], np.full(k, u0), np.full(k, v0), shape, tau_ref, sigma)
+        assert got == pytest.approx(naive.gaussian_iwe(xw, yw, *shape, sigma).var(), rel=1e-12)
     for du, dv in ((0.5, 0), (-0.5, 0), (0, 0.5), (0, -0.5)):
         assert best > c(u0 + du, v0 + dv)
 
