@@ -86,6 +86,25 @@ def test_the_sign_and_the_rms_are_weighted():
     assert fit.rms > 0.01
 
 
+def test_sphere_directions_cover_the_sphere():
+    """The first search's directions are unit vectors spread evenly over the sphere (a Fibonacci lattice): every
+    direction lies within 0.7 of the lattice's spacing sqrt(4 pi / n) of one of them or of its opposite (d and -d
+    fit alike), and they balance (mean ~ 0). The lattice's golden angle halved still made unit vectors, and
+    recovered the exact fields above, with 19 % larger holes (0.78 of the spacing)."""
+    rng = np.random.default_rng(4)
+    probes = rng.normal(size=(20000, 3))
+    probes /= np.linalg.norm(probes, axis=1, keepdims=True)
+    for n in (100, 600):
+        d = sphere_directions(n)
+        assert d.shape == (n, 3)
+        np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1.0, rtol=1e-12)
+        hole = np.arccos(np.clip(np.abs(probes @ d.T).max(axis=1), -1.0, 1.0)).max()
+        assert hole < 0.7 * np.sqrt(4.0 * np.pi / n)
+        assert np.abs(d.mean(axis=0)).max() < 0.02  # the whole sphere, not a half (which |d . probe| would pass)
+    cube = sphere_directions(26)
+    assert cube.shape == (26, 3) and np.unique(np.round(cube, 12), axis=0).shape == (26, 3)
+
+
 @pytest.mark.parametrize("kwargs,match", [
     (dict(n=5), "at least 6"),
     (dict(weights=-1.0), "weights"),
