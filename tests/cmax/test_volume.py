@@ -272,3 +272,20 @@ def test_the_refusal_of_bounds_is_one_bin_spacing_exactly():
         want = naive.event_volume(ev.x, ev.y, ev.t, ev.p, bins, H, W, t0=t0, t1=t1)
         np.testing.assert_allclose(vol, want, rtol=1e-6, atol=1e-7)
         assert np.abs(vol).sum() > 0.1
+
+
+@pytest.mark.parametrize("split", [False, True])
+def test_events_whole_on_pixels_outside_explicit_bounds_match_naive(split):
+    """Events on integer coordinates take the two-add path only with t* in [0, B - 1): one less than a bin before
+    t0 (t* in (-1, 0)) keeps only its weight in bin 0. With split_polarity a negative event's bin -1 is the
+    positive channels' last bin in the flat buffer: the path must not take it there."""
+    rng = np.random.default_rng(13)
+    n = 120
+    x = rng.integers(0, W, n).astype(float)
+    y = rng.integers(0, H, n).astype(float)
+    t = np.sort(rng.uniform(-0.2, 1.2, n))  # bins 0.25 s apart on [0, 1]: events before t0 and after t1
+    ev = from_arrays(x, y, t, rng.choice([-1, 1], n))
+    assert np.any((ev.t < 0) & (ev.p < 0)) and np.any(ev.t > 1)
+    got = event_volume(ev, 5, (H, W), t0_s=0.0, t1_s=1.0, split_polarity=split)
+    want = naive.event_volume(ev.x, ev.y, ev.t, ev.p, 5, H, W, t0=0.0, t1=1.0, split_polarity=split)
+    np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-6)
