@@ -44,6 +44,9 @@ def test_from_arrays_converts_and_is_read_only():
     np.testing.assert_array_equal(ev.t, t)
     np.testing.assert_array_equal(ev.p, p)
     assert ev.duration_s == pytest.approx(t[-1] - t[0])
+    # two events have a duration, one or none 0
+    assert ev.slice_index(3, 5).duration_s == pytest.approx(t[4] - t[3]) and t[4] > t[3]
+    assert ev.slice_index(3, 4).duration_s == 0.0 and ev.slice_index(3, 3).duration_s == 0.0
     with pytest.raises(ValueError):
         ev.x[0] = 1.0  # read-only
     with pytest.raises(AttributeError):
