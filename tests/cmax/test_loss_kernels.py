@@ -213,6 +213,18 @@ def test_timestamp_loss_matches_naive(seed, integer, normalize, tau_refs):
         assert want > 0
 
 
+def test_the_loss_object_defaults_are_the_papers_start_and_end_touched():
+    """TimestampLoss(shape) is eq. 8's pair of references, start and end, normalised by the touched cells, as
+    timestamp_loss's defaults (no caller in the package gave the object none: a changed default passed)."""
+    fn = TimestampLoss((H, W))
+    assert fn.tau_refs.tolist() == [0.0, 1.0] and fn.eps == 1e-9 and fn.normalize == "touched"
+    x, y, tau, pol, u, v = _window(5)
+    pol = np.asarray(pol, np.int64)
+    assert fn(x, y, tau, pol, u, v, grad=False) == timestamp_loss(x, y, tau, pol, u, v, (H, W), grad=False)
+    want = naive.timestamp_loss(x, y, tau, pol, u, v, H, W, (0.0, 1.0), eps=1e-9, normalize=True)
+    assert fn(x, y, tau, pol, u, v, grad=False) == pytest.approx(want, rel=1e-10)
+
+
 def test_timestamp_loss_per_reference_and_object_reuse():
     fn = TimestampLoss((H, W), tau_refs=(0.0, 0.5, 1.0), eps=1e-6, normalize=True)
     a = _window(0, n=10)
