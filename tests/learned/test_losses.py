@@ -278,6 +278,9 @@ def test_teacher_loss():
     assert fine_only.item() == pytest.approx(1e-2, rel=1e-6)  # sqrt(0 + eps^2)
     off = teacher_loss([teacher / (nb - 1) + 0.25], batch, nb)  # every component 1 px (0.25 x (nb - 1)) off
     assert off.item() == pytest.approx(np.sqrt(1.0 + 1e-4), rel=1e-6)
+    # several flows: the mean over them (mutant: their sum)
+    both = teacher_loss([teacher / (nb - 1) + 0.25, teacher / (nb - 1)], batch, nb)
+    assert both.item() == pytest.approx((np.sqrt(1.0 + 1e-4) + 1e-2) / 2, rel=1e-6)
     flows = [e.clone().requires_grad_(True) for e in exact]
     teacher_loss(flows, batch, nb).backward()
     assert all(f.grad is not None and torch.isfinite(f.grad).all() for f in flows)
@@ -285,3 +288,49 @@ def test_teacher_loss():
         teacher_loss(flows, {k: v for k, v in batch.items() if k != "teacher"}, nb)
     with pytest.raises(ValueError, match="teacher has shape"):
         teacher_loss([torch.zeros(2, 2, h, w + 16)], batch, nb)
+
+
+def test_upsample_scales_each_component_by_its_own_axis():
+    # (mutant: dx and dy scaled by each other's ratio; a square ratio, as above, cannot tell them apart)
+    flow = torch.zeros(1, 2, 4, 5, dtype=torch.float64)
+    flow[:, 0], flow[:, 1] = 1.5, -2.0
+    up = upsample_flow(flow, (8, 20))  # H x 2, W x 4
+    torch.testing.assert_close(up[0, 0], torch.full((8, 20), 6.0, dtype=torch.float64))
+    torch.testing.assert_close(up[0, 1], torch.full((8, 20), -4.0, dtype=torch.float64))
+
+
+def test_scale_weights_weigh_both_terms_of_each_scale():
+    h, w = 8, 12
+    batch = _tiny_batch(2, h, w, sizes=(15, 11))
+    gen = torch.Generator().manual_seed(2)
+    flows = [torch.randn(2, 2, h // 2, w // 2, generator=gen, dtype=torch.float64),
+             torch.randn(2, 2, h, w, generator=gen, dtype=torch.float64)]
+    plain = flow_loss(flows, batch, num_bins=5, lambda_smooth=0.5, backend="torch")
+    got = flow_loss(flows, batch, num_bins=5, lambda_smooth=0.5, scale_weights=(2.0, 0.25), backend="torch")
+    for k in ("timestamp_0", "timestamp_1", "smooth_0", "smooth_1"):  # the per-scale terms are unweighted
+        assert got[k].item() == pytest.approx(plain[k].item(), rel=1e-12)
+    want_time = 2.0 * plain["timestamp_0"].item() + 0.25 * plain["timestamp_1"].item()
+    want_smooth = 0.5 * (2.0 * plain["smooth_0"].item() + 0.25 * plain["smooth_1"].item())
+    assert got["timestamp"].item() == pytest.approx(want_time, rel=1e-12)
+    assert got["smooth"].item() == pytest.approx(want_smooth, rel=1e-12)
+    assert got["loss"].item() == pytest.approx(want_time + want_smooth, rel=1e-12)
+
+
+def test_canvas_margin_is_a_padded_image_on_every_side():
+    # flow_loss with a margin m is the timestamp loss of the events moved by (m, m) on an (H + 2m) x (W + 2m)
+    # image: checked for pushes out of each of the four sides (mutant: the margin added to one side of the
+    # height only, which a push along x alone cannot see)
+    h, w, m = 64, 80, 16
+    batch, _ = _translation_batch(h, w)
+    for push in ((-12.0, 0.0), (12.0, 0.0), (0.0, -12.0), (0.0, 12.0)):
+        flow = _constant(h, w, push)
+        got = flow_loss([flow], batch, num_bins=9, lambda_smooth=0.0, eps=0.01, normalize="none",
+                        canvas_margin_px=m, backend="torch")["timestamp"].item()
+        u = torch.full(batch["x"].shape, push[0], dtype=torch.float64)  # (the flow's dtype, as flow_loss's)
+        v = torch.full(batch["x"].shape, push[1], dtype=torch.float64)
+        want = timestamp_loss(batch["x"] + m, batch["y"] + m, batch["tau"], batch["pol"], u, v, h + 2 * m, w + 2 * m,
+                              batch["offsets"], eps=0.01, normalize="none", backend="torch").item()
+        assert got == pytest.approx(want, rel=1e-9), push
+        no_margin = flow_loss([flow], batch, num_bins=9, lambda_smooth=0.0, eps=0.01, normalize="none",
+                              backend="torch")["timestamp"].item()
+        assert no_margin < got, push  # (the push drops events off the unpadded image)
