@@ -139,6 +139,10 @@ def test_upsample_and_depth_and_crop():
     d = torch.full((1, 1, 2, 3), 1.5)
     up = upsample_disparity(d, (8, 12))
     assert up.shape == (1, 1, 8, 12) and torch.allclose(up, torch.full_like(up, 6.0))
+    # a disparity is horizontal: it scales with the width alone (mutant: by the height's ratio, which the
+    # square ratio above cannot tell apart)
+    up = upsample_disparity(d, (4, 12))
+    assert up.shape == (1, 1, 4, 12) and torch.allclose(up, torch.full_like(up, 6.0))
     assert depth_from_disparity(torch.tensor(2.0), F_PX, B_M).item() == pytest.approx(10.0)
     with pytest.raises(ValueError, match="baseline_m > 0"):
         depth_from_disparity(torch.tensor(2.0), F_PX, 0.0)
@@ -244,3 +248,19 @@ def test_gt_depth_and_pose_reproduce_the_simulators_gt_flow(tmp_path):
     reversed_pose = flow_from_disparity_pose(torch.tensor(disp)[None, None], -torch.tensor(pose)[None], k,
                                              right.baseline_m, 2)[0].numpy()
     assert np.abs(reversed_pose[:, seen] - want[:, seen]).max() > 0.5
+
+
+def test_points_moved_behind_the_camera_are_clamped_to_min_depth():
+    # disparity 20 px: Z = 200 * 0.1 / 20 = 1 m; a translation of -2 m along z brings every point to Z = -1 m,
+    # clamped to min_depth_m = 0.5: x* = fx X / 0.5 + cx = 2 (x - cx) + cx, so (B = 2) u = x - cx, v = y - cy
+    # (mutant: no clamp, the point projected through Z = -1: u = -2 (x - cx))
+    h, w = 3, 4
+    disp = torch.full((1, 1, h, w), 20.0, dtype=torch.float64)
+    pose = torch.tensor([[0.0, 0.0, 0.0, 0.0, 0.0, -2.0]], dtype=torch.float64)
+    flow = flow_from_disparity_pose(disp, pose, K, B_M, 2, min_depth_m=0.5)
+    ys, xs = torch.meshgrid(torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64), indexing="ij")
+    torch.testing.assert_close(flow[0, 0], xs - K[0, 2])
+    torch.testing.assert_close(flow[0, 1], ys - K[0, 3])
+    # a point brought exactly onto the camera's plane (Z = 0) has a finite flow
+    pose[0, 5] = -1.0
+    assert torch.isfinite(flow_from_disparity_pose(disp, pose, K, B_M, 2)).all()
