@@ -210,3 +210,19 @@ def test_bounds_that_leave_every_event_outside_the_bins_are_refused():
         batched_event_volume(x, y, t, p, [0, 3, 6], 3, 4, 4, t0_s=[10.0, 30.0], t1_s=[10.02, 30.02])
     vol = batched_event_volume(x, y, t, p, [0, 3, 6], 3, 4, 4, t0_s=[10.0, 20.015], t1_s=[10.02, 20.035])
     assert float(vol[1].abs().sum()) > 0
+
+
+def test_a_window_between_one_and_two_bins_outside_its_bounds_is_refused():
+    """The rule's edge is one bin (an event a bin or more away from the bounds has no weight): events that end
+    1.5 bins before t0_s (or start 1.5 bins after t1_s) are refused, 0.5 bins before is taken (mutant: the
+    edge at two bins)."""
+    t = torch.tensor([10.0, 10.01, 10.02], dtype=torch.float64)
+    x = y = torch.zeros(3)
+    p = torch.ones(3)
+    # 3 bins over [t0_s, t0_s + 0.02]: a bin is 0.01 s
+    with pytest.raises(EventsError, match=r"^window 0: its events span"):
+        event_volume(x, y, t, p, 3, 4, 4, t0_s=10.035, t1_s=10.055)
+    with pytest.raises(EventsError, match=r"^window 0: its events span"):
+        event_volume(x, y, t, p, 3, 4, 4, t0_s=9.965, t1_s=9.985)
+    assert float(event_volume(x, y, t, p, 3, 4, 4, t0_s=10.025, t1_s=10.045).abs().sum()) > 0
+    assert float(event_volume(x, y, t, p, 3, 4, 4, t0_s=9.975, t1_s=9.995).abs().sum()) > 0
