@@ -129,14 +129,16 @@ def test_count_image_equals_naive_splat_and_gradcheck():
     assert torch.equal(warp_by_disparity(img, disp, -1.0, torch.zeros(2))[0], img)
 
 
-def _naive_consistency(dl, dr):
+def _naive_consistency(dl, dr, cx_offset_px=0.0):
+    """Both directions of the left-right check written out: the left pixel x reads the right disparity at
+    x - d_L(x) - c, the right pixel x the left one at x + d_R(x) + c (c = cx_left - cx_right)."""
     h, w = dl.shape
     total = 0.0
     for a, b, s in ((dl, dr, -1.0), (dr, dl, 1.0)):
         vals = []
         for y in range(h):
             for x in range(w):
-                xq = x + s * a[y, x]
+                xq = x + s * (a[y, x] + cx_offset_px)
                 if 0 <= xq <= w - 1:
                     x0 = min(int(np.floor(xq)), w - 2)
                     f = xq - x0
@@ -152,6 +154,37 @@ def test_consistency_by_hand():
     assert got.item() == pytest.approx(_naive_consistency(dl, dr), rel=1e-12)
     const = torch.full((1, 1, 5, 12), 2.0, dtype=torch.float64)
     assert lr_consistency_loss(const, const).item() == pytest.approx(0.0, abs=1e-14)
+    # with principal points that differ, both directions shift by c = cx_left - cx_right (mutant: the right
+    # direction shifted by -c, which the c = 0 case above cannot see)
+    for c in (1.5, -0.75):
+        got = lr_consistency_loss(_t(dl)[None, None], _t(dr)[None, None], c)
+        assert got.item() == pytest.approx(_naive_consistency(dl, dr, c), rel=1e-12), c
+
+
+def test_stereo_census_loss_principal_point_offset_is_a_further_shift_both_ways():
+    # right_on_left(x) = right(x - d - c) and left_on_right(x) = left(x + d + c): with constant disparities,
+    # (d, c) is the same loss as (d + c, 0) in both directions (mutant: the left warp shifted by +c)
+    rng = np.random.default_rng(8)
+    cl, cr = _t(rng.normal(size=(2, 2, 1, 6, 14)))
+    for d, c in ((1.25, 0.5), (2.0, -0.75)):
+        disp = torch.full((2, 1, 6, 14), d, dtype=torch.float64)
+        shifted = torch.full((2, 1, 6, 14), d + c, dtype=torch.float64)
+        got = stereo_census_loss(cl, cr, disp, disp, 1e-3, c)
+        want = stereo_census_loss(cl, cr, shifted, shifted, 1e-3, 0.0)
+        torch.testing.assert_close(got, want, rtol=1e-12, atol=0)
+        per_sample = stereo_census_loss(cl, cr, disp, disp, 1e-3, torch.tensor([c, 0.0], dtype=torch.float64))
+        torch.testing.assert_close(per_sample[0], want[0], rtol=1e-12, atol=0)
+
+
+def test_stereo_census_loss_is_the_mean_over_channels_and_valid_pixels_by_hand():
+    # left census 0, right census 1 in every one of 3 channels: each direction's mean of rho is sqrt(1 + eps^2)
+    # whatever the disparity (mutant: the sum over channels divided by the pixels alone, 3 times that)
+    h, w, c, eps = 4, 9, 3, 1e-3
+    cl, cr = torch.zeros(1, c, h, w, dtype=torch.float64), torch.ones(1, c, h, w, dtype=torch.float64)
+    for d in (0.0, 2.5):
+        disp = torch.full((1, 1, h, w), d, dtype=torch.float64)
+        got = stereo_census_loss(cl, cr, disp, disp, eps).item()
+        assert got == pytest.approx(2 * np.sqrt(1 + eps**2), rel=1e-12), d
 
 
 def test_stereo_census_loss_is_lowest_at_the_true_disparity():
