@@ -313,3 +313,120 @@ def test_pose_teacher_term_against_numpy_and_its_gradient():
         pose_teacher_loss(ol, b)
     with pytest.raises(ValueError, match="teacher_pose has shape"):
         pose_teacher_loss(ol, {**b, "teacher_pose": teacher[:, :3]})
+
+
+def _composed_terms(ol, orr, b, nb, size, res):
+    """The per-scale terms of egodepth_loss written out from the module docstring with its defaults (census
+    window 7, beta 0.1, Charbonnier eps 1e-3, count images at tau 0.5, smoothness eps 1e-3 normalised), each
+    camera through its own intrinsics."""
+    from learned.egodepth_geometry import upsample_disparity
+    from learned.losses import charbonnier_smoothness_torch
+    from learned.stereo_loss import (
+        event_count_image,
+        lr_consistency_loss,
+        soft_census_transform_torch,
+        stereo_census_loss,
+    )
+
+    cx_off = float(b["cx_offset_px"])
+    terms = []
+    for dl, dr in zip(ol["disparity"], orr["disparity"], strict=True):
+        h, w = (size if res == "input" else tuple(dl.shape[2:]))
+        sdl, sdr = (upsample_disparity(dl, size), upsample_disparity(dr, size)) if res == "input" else (dl, dr)
+        temporal, census = 0.0, {}
+        for cam, d, out in (("left", dl, ol), ("right", dr, orr)):
+            e = b[cam]
+            _, uv = camera_flow_at_events(d, out["pose"], e, b[f"intrinsics_{cam}"], b["baseline_m"], nb, size)
+            u, v = uv[:, 0].contiguous(), uv[:, 1].contiguous()
+            temporal = temporal + timestamp_loss(e["x"], e["y"], e["tau"], e["pol"], u, v, size[0], size[1],
+                                                 e["offsets"], backend="torch")
+            xs = (e["x"] + (0.5 - e["tau"]) * u + 0.5) * (w / size[1]) - 0.5
+            ys = (e["y"] + (0.5 - e["tau"]) * v + 0.5) * (h / size[0]) - 0.5
+            census[cam] = soft_census_transform_torch(event_count_image(xs, ys, e["offsets"], h, w), 7, 0.1)
+        terms.append({
+            "temporal": temporal.item(),
+            "stereo": stereo_census_loss(census["left"], census["right"], sdl, sdr, 1e-3,
+                                         cx_off * w / size[1]).mean().item(),
+            "consistency": lr_consistency_loss(dl, dr, cx_off * dl.shape[3] / size[1]).mean().item(),
+            "smoothness": charbonnier_smoothness_torch(torch.cat([dl, dr], 1), 1e-3, True).mean().item(),
+        })
+    return terms
+
+
+def test_terms_equal_their_definitions_with_the_documented_defaults():
+    """Every per-scale term against its definition composed from the pieces (kills: a census window or
+    stereo_tau_ref default other than the documented 7 and 0.5, the right camera warped through the left
+    intrinsics, the scale grid's pixel-centre mapping without its half pixel or with x's ratio for y, the
+    principal-point offset left in input px on a coarse grid), and the total as the paper's weights."""
+    rng = np.random.default_rng(11)
+    h, w = 12, 16
+    b = _batch(11, h, w, n=160)
+    b["intrinsics_right"] = torch.tensor([[24.0, 21.0, 6.0, 5.0]] * 2, dtype=torch.float64)  # not the left's
+    b["cx_offset_px"] = torch.tensor(1.5, dtype=torch.float64)
+    scales = ((3, 8), (6, 4), (12, 16))  # ratios differ between x and y
+    ol, orr = _outputs(rng, scales), _outputs(rng, scales)
+    for out in (ol, orr):
+        out["pose"] = torch.tensor(rng.normal(scale=0.05, size=(2, 6)))
+    for res in ("input", "scale"):
+        got = egodepth_loss(ol, orr, b, 5, stereo_resolution=res, backend="torch")
+        want = _composed_terms(ol, orr, b, 5, (h, w), res)
+        for s, terms in enumerate(want):
+            for t, value in terms.items():
+                assert got[f"{t}_{s}"].item() == pytest.approx(value, rel=1e-10), (res, s, t)
+        total = sum(x["temporal"] + x["stereo"] + 0.1 * x["consistency"] + 0.2 * x["smoothness"] for x in want)
+        assert got["loss"].item() == pytest.approx(total, rel=1e-10)
+
+
+def test_dither_moves_each_axis_by_its_own_seeded_draws():
+    """dither_px: event i of a camera is moved by the i-th of the seeded uniform draws in [-d/2, d/2) of each axis
+    (x the first row of ``torch.rand(2, n)``, y the second): the loss equals the undithered loss of the events
+    moved so (mutant: y moved by x's draws)."""
+    rng = np.random.default_rng(12)
+    b = _batch(12, 12, 16, n=120)
+    scales = ((6, 8), (12, 16))
+    ol, orr = _outputs(rng, scales), _outputs(rng, scales)
+    got = egodepth_loss(ol, orr, b, 5, census_window=3, dither_px=0.6, dither_seed=3, backend="torch")
+    moved = dict(b)
+    for cam in ("left", "right"):
+        e = dict(b[cam])
+        n = e["x"].shape[0]
+        draws = (torch.rand(2, n, generator=torch.Generator().manual_seed(3), dtype=torch.float64) - 0.5) * 0.6
+        e["x"], e["y"] = e["x"] + draws[0], e["y"] + draws[1]
+        moved[cam] = e
+    want = egodepth_loss(ol, orr, moved, 5, census_window=3, backend="torch")
+    plain = egodepth_loss(ol, orr, b, 5, census_window=3, backend="torch")
+    for k in want:
+        assert got[k].item() == pytest.approx(want[k].item(), rel=1e-12), k
+    assert got["temporal"].item() != pytest.approx(plain["temporal"].item(), rel=1e-6)
+
+
+def test_outside_term_counts_events_warped_above_and_below_the_image():
+    """The ``outside`` term's rows: a vertical motion of the 32 x 64 pair moves events past the top and bottom
+    rows, each counted by its distance beyond row 0 or row 31 (mutant: beyond the width's last column, 63,
+    which the sideways motion of the test above cannot see)."""
+    b = _shifted_stereo_batch(2)
+    grids = ((16, 32), (32, 64))
+    disp = [torch.full((1, 1, h, w), 2.0 * w / 64, dtype=torch.float64) for h, w in grids]
+    pose = torch.tensor([[0.0, 0.0, 0.0, 0.0, 0.5, 0.0]], dtype=torch.float64)
+    moving = {"disparity": disp, "pose": pose}
+    terms = egodepth_loss(moving, moving, b, 5, census_window=3, lambda_outside=1.0, backend="torch")
+    naive = _naive_outside(b, disp[-1], pose, 0.0)
+    assert terms["outside_1"].item() == pytest.approx(naive, rel=1e-12) and naive > 0.25
+
+
+def test_disparity_teacher_term_reads_the_rows_of_a_crop_taller_than_wide():
+    """The events' rows index the teacher's height (mutant: clamped to the width, which a square or wide crop
+    cannot tell apart)."""
+    from learned.egodepth_loss import disparity_teacher_loss
+
+    rng = np.random.default_rng(13)
+    h, w, n = 12, 6, 50
+    b = {"left": _events(rng, n, h, w)}
+    disp = torch.tensor(rng.uniform(0.5, 2.0, size=(2, 1, h, w)))
+    teacher = torch.tensor(rng.uniform(0.2, 1.2, size=(2, 1, h, w)))
+    got = disparity_teacher_loss({"disparity": [disp]}, b | {"teacher_disparity": teacher})
+    ev, offs = b["left"], b["left"]["offsets"].tolist()
+    diffs = [abs(disp[s, 0, int(ev["y"][i]), int(ev["x"][i])] - teacher[s, 0, int(ev["y"][i]), int(ev["x"][i])])
+             for s in range(2) for i in range(offs[s], offs[s + 1])]
+    assert max(int(y) for y in ev["y"]) > w - 1  # rows past the width's last index
+    assert got.item() == pytest.approx(float(np.mean(diffs)), rel=1e-12)
