@@ -324,3 +324,41 @@ def test_pose_teacher_is_the_solvers_motion_over_the_sample_span(seq, tmp_path):
     np.testing.assert_allclose(s["teacher_disparity"].numpy(), ds[2]["teacher_disparity"].numpy())
     assert np.isfinite(s["teacher_disparity"].numpy()).all()
     assert "teacher_pose" not in collate_stereo_windows([_dataset(seq)[0]])
+
+
+def test_principal_point_offset_and_right_intrinsics_are_the_right_cameras(seq):
+    """cx_offset_px is cx_left - cx_right and intrinsics_right the right camera's, at the crop (the simulated
+    pair's principal points agree, so a right camera with its cx moved 2 px: mutant, the sign of the offset)."""
+    paths, left, right = seq
+    moved = dataclasses.replace(right, cx=right.cx - 2.0, cy=right.cy + 1.0)
+    ds = StereoEventWindowDataset(paths["data"], left, moved, num_events=800, crop=CROP, num_bins=5, seed=4)
+    s = ds[1]
+    x0, y0 = s["left"]["crop_origin"].tolist()
+    assert s["cx_offset_px"] == pytest.approx(left.cx - moved.cx) and s["cx_offset_px"] == pytest.approx(2.0)
+    np.testing.assert_allclose(s["intrinsics_right"].numpy(), [moved.fx, moved.fy, moved.cx - x0, moved.cy - y0])
+
+
+def test_right_events_at_the_windows_last_time_are_in_the_sample(seq, tmp_path):
+    """The right events of a sample are those with t0 <= t <= t1, the last left event's time included: right
+    events given exactly that time (the first later ones up to one inside the crop) must be in it (mutant: the
+    right window cut at t < t1)."""
+    paths, _, _ = seq
+    ds = _dataset(seq)
+    i = 2
+    s = ds[i]
+    t1 = s["left"]["t1_s"]
+    x0, y0 = s["left"]["crop_origin"].tolist()
+
+    def at_t1(e):
+        e = e.copy()
+        later = np.flatnonzero(e[:, 2] > t1)
+        inside = later[(e[later, 0] >= x0) & (e[later, 0] <= x0 + CROP[1] - 1) & (e[later, 1] >= y0)
+                       & (e[later, 1] <= y0 + CROP[0] - 1)]
+        e[later[0]:inside[0] + 1, 2] = t1  # (the times stay sorted)
+        return e
+
+    edited = _copy_events(paths["data"], tmp_path / "at_t1_data.hdf5", right_fn=at_t1)
+    got = _dataset(seq, files=edited)[i]
+    assert got["left"]["t1_s"] == t1
+    tau = got["right"]["tau"].numpy()
+    assert tau.max() == 1.0 and got["right"]["x"].shape[0] > s["right"]["x"].shape[0]
