@@ -284,3 +284,29 @@ def test_images_and_values_that_hold_no_real_numbers_are_refused():
         ncc_cost_volume([[1.0, 2.0], [3.0]], img, 4, 2)
     ints = (img * 10).astype(np.int32)
     np.testing.assert_array_equal(ncc_cost_volume(ints, ints, 4, 2), ncc_cost_volume(ints * 1.0, ints * 1.0, 4, 2))
+
+
+def test_a_best_disparity_at_the_end_of_the_range_is_no_match():
+    """A correlation that is highest at d = 0 (or d = max_disparity) is no peak: not matched, however well it
+    correlates (mutant: the interior test dropped). The same pair shifted by an interior disparity matches."""
+    shape = (40, 80)
+    inner = np.s_[8:-8, 16:-8]
+    left, _ = _dots(shape, lambda x, y: np.zeros_like(x))
+    d, peak = match_disparity(left, left, max_disparity=8, radius=4, shift_window=1)
+    assert np.all(peak[inner] > 0.999)  # a perfect correlation at d = 0 ...
+    assert np.isnan(d).all()  # ... is not matched
+    left, right = _dots(shape, lambda x, y: np.full_like(x, 4.0))
+    d, _ = match_disparity(left, right, max_disparity=8, radius=4, shift_window=1)
+    assert np.isfinite(d[inner]).mean() > 0.95 and np.nanmedian(np.abs(d - 4.0)) < 0.1
+
+
+def test_a_constant_right_window_is_textureless_despite_rounding():
+    """The summed-area tables of a constant 0.1 leave its windows a variance of rounding, a few 1e-16, of either
+    sign; a textured left window over such a right one is no match, -1 (mutant: only the left window's
+    variance tested, the right's rounding read as a correlation)."""
+    rng = np.random.default_rng(9)
+    a = rng.random((1, 40, 60))
+    b = np.full((1, 40, 60), 0.1)
+    cost = ncc_cost_volume(a, b, 4, 3)
+    for d in range(5):
+        np.testing.assert_array_equal(cost[d, :, d + 3:], -1.0)  # (columns whose window has no shifted-in zero)
