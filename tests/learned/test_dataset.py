@@ -268,3 +268,40 @@ def test_a_dsec_event_file_gives_the_samples_of_the_same_events(sim_file, tmp_pa
     cfg = TrainConfig(num_events=N, crop=CROP, num_bins=5, batch_size=2, steps=1, checkpoint_every=1, seed=1)
     train(cfg, h5, tmp_path / "run", progress=False)
     assert load_checkpoint(tmp_path / "run" / "checkpoint.pt")["step"] == 1
+
+
+def test_teacher_flow_of_known_values_follows_crop_and_flips(sim_file, tmp_path, monkeypatch):
+    """The solver's flow of the simulated rotation is zero in every window (and seed 1 flips no sample in x),
+    so the test above cannot see a crop or a flip of it: here the teacher read is a known field, distinct per
+    pixel and component, and seeds are taken that flip samples in x and in y (mutant: the mirrored dx kept
+    its sign)."""
+    import learned.dataset as dataset_module
+    from scripts.cli import main
+
+    teacher = tmp_path / "teacher.h5"
+    assert main(["solve", str(sim_file), "--window-events", str(N), "--out", str(teacher), "--no-progress"]) == 0
+    big_h, big_w = MvsecData(sim_file).sensor_size
+
+    def field(path, k):  # px per second, a different value at every pixel, component and window
+        yy, xx = np.mgrid[0:big_h, 0:big_w].astype(np.float32)
+        return np.stack([xx + 0.01 * yy + k, -(yy + 0.02 * xx) - 2 * k])
+
+    monkeypatch.setattr(dataset_module, "read_window_flow", field)
+    seen = set()
+    for seed in range(20):
+        ds = EventWindowDataset(sim_file, num_events=N, crop=CROP, num_bins=5, seed=seed, random_flip=True,
+                                random_crop=True, teacher_files=[teacher])
+        for i in range(len(ds)):
+            s = ds[i]
+            x0, y0 = s["crop_origin"].tolist()
+            fx, fy = ds.flips(i)
+            seen.add((fx, fy))
+            want = field(None, i)[:, y0:y0 + CROP[0], x0:x0 + CROP[1]] * (s["t1_s"] - s["t0_s"])
+            if fx:  # the crop mirrored left-right: the flow at column w - 1 - c, its dx negated
+                want = np.stack([-want[0][:, ::-1], want[1][:, ::-1]])
+            if fy:
+                want = np.stack([want[0][::-1], -want[1][::-1]])
+            np.testing.assert_allclose(s["teacher"].numpy(), want, rtol=1e-6, atol=1e-6)
+        if len(seen) == 4:
+            break
+    assert seen == {(False, False), (True, False), (False, True), (True, True)}
