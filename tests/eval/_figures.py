@@ -24,3 +24,25 @@ def saved_figures(monkeypatch, module) -> dict:
 def image_values(ax) -> np.ndarray:
     """The values an axes' first image shows, float, NaN where masked."""
     return np.ma.filled(ax.images[0].get_array().astype(float), np.nan)
+
+
+def solve_figure_sources(monkeypatch) -> dict:
+    """The event sources ``cmax solve --figure`` draws and measures from now on: ``{"figure": source,
+    "contrast": source}``, as :mod:`eval.figures_solve`'s ``save_solve_figure`` and ``contrast_gains`` are given
+    them (both still run)."""
+    import eval.figures_solve as figures_solve
+
+    seen = {}
+    draw, gains = figures_solve.save_solve_figure, figures_solve.contrast_gains
+
+    def figure(path, source, result, **kwargs):
+        seen["figure"] = source
+        return draw(path, source, result, **kwargs)
+
+    def contrast(source, result, **kwargs):
+        seen["contrast"] = source
+        return gains(source, result, **kwargs)
+
+    monkeypatch.setattr(figures_solve, "save_solve_figure", figure)
+    monkeypatch.setattr(figures_solve, "contrast_gains", contrast)
+    return seen

@@ -1056,27 +1056,15 @@ def test_figure_with_flicker_filter_draws_the_events_the_solver_was_given(tmp_pa
     moved by the flow (the gain they report was the lamp's smear: median x1.008 against x1.040 without it on a
     simulated flashing scene); now the events drawn are those the solver was given, the flickering pixels' removed
     (by the filter's detection on the window's own events)."""
-    import eval.figures_solve as figures_solve
     from cmax.flicker import remove_flicker
     from tests.cmax.test_flicker import SHAPE, _with_lamp
+    from tests.eval._figures import solve_figure_sources
 
     ev, lamp, _ = _with_lamp()
     npz = tmp_path / "lamp.npz"
     np.savez(npz, t=ev.t, x=ev.x.astype(np.int64), y=ev.y.astype(np.int64), p=np.where(ev.p > 0, 1, 0),
              sensor_size=np.array(SHAPE))
-    seen = {}
-    draw, gains = figures_solve.save_solve_figure, figures_solve.contrast_gains
-
-    def figure(path, source, result, **kwargs):
-        seen["figure"] = source
-        return draw(path, source, result, **kwargs)
-
-    def contrast(source, result, **kwargs):
-        seen["contrast"] = source
-        return gains(source, result, **kwargs)
-
-    monkeypatch.setattr(figures_solve, "save_solve_figure", figure)
-    monkeypatch.setattr(figures_solve, "contrast_gains", contrast)
+    seen = solve_figure_sources(monkeypatch)
     rc, stdout, err = _run(capsys, npz, "--flicker-filter", "--window-ms", 50, "--figure", tmp_path / "f.png",
                            "--out", tmp_path / "r.h5")
     assert rc == 0, err

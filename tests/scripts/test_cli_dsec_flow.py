@@ -160,7 +160,7 @@ def test_figure_with_rectify_map_draws_the_rectified_events(tmp_path, capsys, mo
     dropped)."""
     import h5py
 
-    import eval.figures_solve as figures_solve
+    from tests.eval._figures import solve_figure_sources
 
     x, y, t, p = _moving_events()
     npz = tmp_path / "e.npz"
@@ -168,19 +168,7 @@ def test_figure_with_rectify_map_draws_the_rectified_events(tmp_path, capsys, mo
     ys, xs = np.mgrid[0:H, 0:W].astype(np.float64)
     with h5py.File(tmp_path / "rectify_map.h5", "w") as f:
         f["rectify_map"] = np.stack([xs + 25.0, ys], axis=2)
-    seen = {}
-    draw, gains = figures_solve.save_solve_figure, figures_solve.contrast_gains
-
-    def figure(path, source, result, **kwargs):
-        seen["figure"] = source
-        return draw(path, source, result, **kwargs)
-
-    def contrast(source, result, **kwargs):
-        seen["contrast"] = source
-        return gains(source, result, **kwargs)
-
-    monkeypatch.setattr(figures_solve, "save_solve_figure", figure)
-    monkeypatch.setattr(figures_solve, "contrast_gains", contrast)
+    seen = solve_figure_sources(monkeypatch)
     rc, stdout, err = _solve(capsys, npz, "--rectify-map", tmp_path / "rectify_map.h5", "--window-ms", 30,
                              "--figure", tmp_path / "f.png", "--out", tmp_path / "r.h5")
     assert rc == 0, err
