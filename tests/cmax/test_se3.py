@@ -152,12 +152,10 @@ def test_rotation_log_of_float32_rotations_near_pi_and_across_its_two_regimes():
     np.testing.assert_allclose(rotation_log(R.reshape(20, 20, 3, 3)).reshape(400, 3), n * angles[:, None], atol=2e-15)
 
 
-@pytest.mark.parametrize("angle", [1.0001e-4, 2e-4, 1e-3, 1e-2])
-def test_the_pose_just_above_the_series_keeps_its_digits(angle):
-    """(1 - cos a) / a^2 was computed as written, whose 1 - cos a keeps eps / (a^2 / 2) of its digits: just
-    above the series' 1e-4 rad the translation was 5e-13 off the matrix exponential (and pose_to_twist's v
-    2e-13), against 1e-16 below it."""
-    rng = np.random.default_rng(11)
+def _assert_pose_digits(angle: float, seed: int, w_atol: float | None = None) -> None:
+    """twist_to_pose of 20 random twists of rotation ``angle`` (rad) against the matrix exponential (R to 4e-16, t
+    to 2e-15), and pose_to_twist of its pose back to v (2e-15) and, given ``w_atol``, to w."""
+    rng = np.random.default_rng(seed)
     for _ in range(20):
         n = rng.normal(size=3)
         w = n / np.linalg.norm(n) * angle
@@ -167,22 +165,21 @@ def test_the_pose_just_above_the_series_keeps_its_digits(angle):
         np.testing.assert_allclose(R, R0, rtol=0, atol=4e-16)
         np.testing.assert_allclose(t, t0, rtol=0, atol=2e-15)
         w2, v2 = pose_to_twist(R0, t0, 1.0)
+        if w_atol is not None:
+            np.testing.assert_allclose(w2, w, rtol=0, atol=w_atol)
         np.testing.assert_allclose(v2, v, rtol=0, atol=2e-15)
+
+
+@pytest.mark.parametrize("angle", [1.0001e-4, 2e-4, 1e-3, 1e-2])
+def test_the_pose_just_above_the_series_keeps_its_digits(angle):
+    """(1 - cos a) / a^2 was computed as written, whose 1 - cos a keeps eps / (a^2 / 2) of its digits: just
+    above the series' 1e-4 rad the translation was 5e-13 off the matrix exponential (and pose_to_twist's v
+    2e-13), against 1e-16 below it."""
+    _assert_pose_digits(angle, seed=11)
 
 
 @pytest.mark.parametrize("angle", [1e-6, 5e-5, 9.999e-5])
 def test_the_pose_on_the_series_side_keeps_its_digits(angle):
     """Below 1e-4 rad the coefficients are their series, 1 - a^2 / 6 and 1 / 2 - a^2 / 24: to the matrix
     exponential's digits, as just above (without its a^2 terms, R was 2e-13 off at 1e-4 rad, t 4e-14)."""
-    rng = np.random.default_rng(12)
-    for _ in range(20):
-        n = rng.normal(size=3)
-        w = n / np.linalg.norm(n) * angle
-        v = rng.normal(size=3)
-        R, t = twist_to_pose(w, v, 1.0)
-        R0, t0 = naive_pose(w, v, 1.0)
-        np.testing.assert_allclose(R, R0, rtol=0, atol=4e-16)
-        np.testing.assert_allclose(t, t0, rtol=0, atol=2e-15)
-        w2, v2 = pose_to_twist(R0, t0, 1.0)
-        np.testing.assert_allclose(w2, w, rtol=0, atol=1e-17)
-        np.testing.assert_allclose(v2, v, rtol=0, atol=2e-15)
+    _assert_pose_digits(angle, seed=12, w_atol=1e-17)
