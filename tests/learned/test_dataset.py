@@ -163,7 +163,10 @@ def test_random_flip_mirrors_events_and_is_seeded(sim_file):
         assert torch.equal(again[key], last[key])
 
 
-def test_teacher_flow_follows_crop_and_flips(sim_file, tmp_path):
+def test_teacher_flow_is_read_from_a_solved_file(sim_file, tmp_path):
+    """A teacher file made by cmax solve is read into the samples (crop and flips applied), batched, and checked
+    against the data's windows. The solver's flow of this file is zero in every window, so the crop and the flips
+    are checked on a known field by test_teacher_flow_of_known_values_follows_crop_and_flips."""
     from cmax.result_file import read_window_flow
     from scripts.cli import main
 
