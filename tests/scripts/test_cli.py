@@ -441,6 +441,44 @@ def test_solve_mvsec_frames(tmp_path, capsys):
     assert (r4.t0_s[0], r4.t1_s[0]) == (ts[0], ts[4]) and r4.attrs["dt_frames"] == 4
 
 
+def test_solve_mvsec_frame_step_picks_every_s_th_frame_window(tmp_path, capsys):
+    """``--frame-step S``: the windows start at frames 0, S, 2S, ... (dt frames long) and the result records S
+    and dt. Only the egomotion tests gave the option, and none of them looked at which windows it made."""
+    path, ts = _mvsec(tmp_path, frames=7)
+    rc, _, err = _run(capsys, path, "--out", tmp_path / "s2.h5", "--frame-step", 2)
+    assert rc == 0, err
+    r = _check_result_file(tmp_path / "s2.h5", 3)  # first frames 0, 2, 4 of the 6 windows of dt = 1
+    np.testing.assert_array_equal(r.t0_s, ts[[0, 2, 4]])
+    np.testing.assert_array_equal(r.t1_s, ts[[1, 3, 5]])
+    assert r.attrs["windowing"] == "frames" and r.attrs["frame_step"] == 2 and r.attrs["dt_frames"] == 1
+    rc, _, err = _run(capsys, path, "--out", tmp_path / "s2dt4.h5", "--frame-step", 2, "--dt", 4)
+    assert rc == 0, err
+    r = _check_result_file(tmp_path / "s2dt4.h5", 2)  # first frames 0 and 2 of the 3 windows of dt = 4
+    np.testing.assert_array_equal(r.t0_s, ts[[0, 2]])
+    np.testing.assert_array_equal(r.t1_s, ts[[4, 6]])
+    assert r.attrs["frame_step"] == 2 and r.attrs["dt_frames"] == 4
+    rc, _, err = _run(capsys, path, "--out", tmp_path / "s1.h5")
+    assert rc == 0, err
+    r = _check_result_file(tmp_path / "s1.h5", 6)
+    assert r.attrs["frame_step"] == 1 and r.attrs["min_window_events"] == 0
+
+
+def test_frame_windows_past_the_last_event_are_flagged_not_refused(tmp_path, capsys):
+    """Frames that go on after the events stop: their windows hold no event and are flagged, the others solved.
+    Only a file none of whose frame windows holds an event is refused (another clock, another unit)."""
+    x, y, t, p = _moving_events()
+    t = t + 1.5e9
+    ev = np.stack([x, y, t, np.where(p > 0, 1.0, -1.0)], axis=1)
+    ts = np.linspace(t[0], t[-1] + 0.09, 9)  # frames 0-4 over the events, 5-8 after them
+    img = np.zeros((9, H, W), np.uint8)
+    path = write_mvsec_data(tmp_path / "long_data.hdf5", {"left": {"events": ev, "image_raw": img, "image_raw_ts": ts}})
+    rc, _, err = _run(capsys, path, "--out", tmp_path / "r.h5")
+    assert rc == 0, err
+    r = _check_result_file(tmp_path / "r.h5", 8)
+    assert list(r.status[:4]) == ["ok"] * 4 and r.num_events[4:].tolist() == [0] * 4
+    assert all(s.startswith("too_few_events") for s in r.status[4:]), r.status
+
+
 def test_solve_mvsec_by_event_count(tmp_path, capsys):
     path, _ = _mvsec(tmp_path)
     out = tmp_path / "count.h5"
@@ -602,6 +640,8 @@ def _float32_npz(tmp_path):
                                                                     "9223372036854775807"),
         (lambda p: _mvsec(p)[0], ["--frame-step", str(2 ** 64)], "--frame-step must be at most 9223372036854775807"),
         (lambda p: _mvsec(p)[0], ["--window-events", "1"], "--window-events on an MVSEC file must be >= 2"),
+        (lambda p: _mvsec(p)[0], ["--frame-step", "0"], "--frame-step must be >= 1, got 0"),
+        (lambda p: _npz(p), ["--min-window-events", "-1"], "--min-window-events must be >= 0, got -1"),
         (lambda p: _npz(p), ["--jobs", "0"], "--jobs must be >= 1"),
         (lambda p: _npz(p), ["--dt", "4"], "--dt applies to MVSEC"),
         (lambda p: _npz(p, sensor_size=False), ["--sensor-size", "20", "20"], "outside the sensor 20x20"),
@@ -628,6 +668,30 @@ def test_bad_input_one_line_status_2(tmp_path, capsys, make, extra, message):
     assert len(lines) == 1 and lines[0].startswith("cmax: error: "), err
     assert message in lines[0]
     assert "Traceback" not in err and not (tmp_path / "out.h5").exists()
+
+
+def test_set_values_are_taken_as_their_fields_types():
+    """``--set FIELD=VALUE``: an integer for a float field is that float, a list for a tuple field that tuple, a
+    bare word for a text field that text, and the last item of a field wins (``_set_item`` names it); True for a
+    float field (a bool, no number of the field's kind), a float for an integer field and a bare word for a number
+    are refused, naming the item."""
+    from cmax.patch_flow import PatchFlowConfig
+    from scripts.cli import CliError, _set_item, _with_settings
+
+    base = PatchFlowConfig()
+    items = ["eps=1", "max_iter=[5, 4, 3, 2]", "model=bilinear", "smooth_weight=0.01", "eps=2"]
+    config = _with_settings(base, items)
+    assert type(config.eps) is float and config.eps == 2.0
+    assert config.max_iter == (5, 4, 3, 2) and type(config.max_iter) is tuple
+    assert config.model == "bilinear" and config.smooth_weight == 0.01
+    assert _set_item(items, "eps") == "eps=2" and _set_item(items, "ftol") is None
+    for item, message in (("eps=True", "--set 'eps=True': eps takes a float (now 0.05), got bool"),
+                          ("min_events=1.5", "--set 'min_events=1.5': min_events takes a int (now 100), got float"),
+                          ("eps=abc", "--set 'eps=abc': 'abc' is not a Python literal"),
+                          ("epsilon=1", "--set 'epsilon=1': PatchFlowConfig has no field 'epsilon'")):
+        with pytest.raises(CliError) as err:
+            _with_settings(base, [item])
+        assert str(err.value).startswith(message), err.value
 
 
 def test_time_unit_reads_an_npz_of_nanoseconds(tmp_path, capsys):
@@ -788,6 +852,9 @@ def test_output_that_is_a_folder_is_refused_before_anything_is_written(tmp_path,
     # a very high --min-window-events is said to take every event
     rc, _, err = _run(capsys, src, "--out", tmp_path / "r.h5", "--min-window-events", 10**8)
     assert rc == 0 and "is more than the input's 3000 events: every window is solved on all of them" in err
+    # as many as the input holds is no more than it: no note
+    rc, _, err = _run(capsys, src, "--out", tmp_path / "r3.h5", "--min-window-events", 3000)
+    assert rc == 0 and "is more than the input's" not in err, err
 
 
 def test_smoke_real_davis346_sample(tmp_path, capsys):
