@@ -73,6 +73,7 @@ def test_evaluate_says_when_the_result_holds_part_of_the_data_windows(tmp_path, 
                               "--out", tmp_path / pred.stem, "--no-progress", "--figures", 0)
         assert rc == 0, err
         assert ("the result holds 2 of the data's 16 frame windows" in stdout) == said
+        assert ("the result holds" in stdout) == said  # (a whole one is not said to hold 16 of the 16)
         m = json.loads((tmp_path / pred.stem / "metrics.json").read_text())
         assert m["sequence_metrics"]["n_data_frame_windows"] == 16
 
@@ -172,6 +173,21 @@ def test_evaluate_protocol_set_changes_and_names_the_protocol(evaluated, tmp_pat
         assert rc == 2 and why in err and not (tmp_path / "bad").exists(), (item, err)
 
 
+def test_protocol_set_names_read_as_text_and_a_setting_of_the_presets_value_changes_no_name():
+    """``--protocol-set name=2019`` names the protocol "2019" (the text, not the number a literal reads as); an item
+    that sets a field to the preset's own value changes nothing, so the name stays the preset's; the last item of
+    a field wins."""
+    from scripts.cli import _protocol_with_settings
+
+    assert _protocol_with_settings("standard", []) == "standard"
+    named = _protocol_with_settings("standard", ["name=2019", "outlier_px=0.5"])
+    assert named.name == "2019" and named.outlier_px == 0.5
+    same = _protocol_with_settings("standard", ["outlier_px=3.0"])
+    assert same.name == "standard" and same.outlier_px == 3.0
+    last = _protocol_with_settings("standard", ["outlier_px=0.5", "outlier_px=2"])
+    assert last.name == "standard+outlier_px=2" and last.outlier_px == 2
+
+
 def test_an_earlier_evaluation_of_other_inputs_is_kept_unless_overwrite(evaluated, tmp_path, capsys):
     seq, pred, out, rc, _, _ = evaluated
     assert rc == 0
@@ -258,6 +274,19 @@ def test_a_full_disk_at_the_new_metrics_keeps_the_earlier_evaluation_whole(evalu
     assert rc == 2 and "No space left on device writing" in err and "metrics.json" in err
     after = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file() and ".evaluate" not in str(p)}
     assert after == before  # the new figures were not moved in: the metrics failed first
+
+
+def test_evaluate_no_name_check_takes_files_named_for_other_sequences(tmp_path, capsys):
+    """Data and GT whose names give two sequences are refused, naming ``--no-name-check``, which takes them."""
+    seq = make_sequence(tmp_path)
+    gt = tmp_path / "renamed_gt.hdf5"
+    shutil.copy(seq["gt"], gt)
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V)
+    args = ["evaluate", "--data", seq["data"], "--gt", gt, "--pred", pred, "--dt", 1, "--no-progress", "--figures", 0]
+    rc, _, err = cli(capsys, *args, "--out", tmp_path / "checked")
+    assert rc == 2 and "the files name different sequences" in err and "--no-name-check" in err, err
+    rc, stdout, err = cli(capsys, *args, "--out", tmp_path / "unchecked", "--no-name-check")
+    assert rc == 0 and "AEE 0.000 px" in stdout, err
 
 
 def test_evaluate_bad_input(tmp_path, capsys):
