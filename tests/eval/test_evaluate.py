@@ -209,6 +209,13 @@ def test_dt_mismatch_is_reported(seq, tmp_path):
     attr = make_pred(tmp_path / "attr.h5", seq["data"], 1, lambda k, t0, t1: V, attrs={"dt_frames": 4})
     with pytest.raises(EvaluationError, match="dt_frames"):
         run(seq, attr, tmp_path / "out")
+    # a result of which only some windows span another dt is not said to look like that dt
+    with MvsecData(seq["data"]) as d:
+        w1, w2 = d.frame_windows(1), d.frame_windows(2)
+    mixed = make_pred(tmp_path / "mixed.h5", seq["data"], 1, lambda k, t0, t1: V, windows=[*w1[:3], w2[3]])
+    with pytest.raises(EvaluationError, match=r"1 of 4 windows do not match .* \(dt = 2\), not dt = 1") as err:
+        run(seq, mixed, tmp_path / "out")
+    assert "looks like" not in str(err.value)
 
 
 def test_a_window_given_twice_is_refused(seq, tmp_path):
@@ -514,6 +521,58 @@ def test_a_resume_drops_the_earlier_figures_it_does_not_draw_again(seq, tmp_path
     assert sorted(p.name for p in (out / "figures").iterdir()) == ["window_00000.png", "window_00015.png"]
     ref = run(seq, pred, tmp_path / "ref", figures=2)
     assert m["windows"] == ref["windows"] and m["sequence_metrics"] == ref["sequence_metrics"]
+
+
+def test_an_earlier_evaluation_of_another_dt_or_protocol_is_kept_unless_overwrite(seq, tmp_path):
+    """The earlier evaluation in out_dir is of other inputs where its dt or its protocol differs, though its files
+    are the same (a result solved again at dt = 4 into the same path): refused, naming what differs, and kept."""
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V)
+    out = tmp_path / "out"
+    first = run(seq, pred, out)
+    with pytest.raises(EvaluationError, match=r"holds an evaluation of other inputs \(its protocol differs\)"):
+        run(seq, pred, out, protocol=dataclasses.replace(get_protocol("standard"), outlier_px=0.5))
+    make_pred(pred, seq["data"], 4, lambda k, t0, t1: V)  # (the same file, now of dt = 4 windows)
+    with pytest.raises(EvaluationError, match=r"holds an evaluation of other inputs \(its dt differs\)"):
+        run(seq, pred, out, dt=4)
+    assert json.loads((out / "metrics.json").read_text())["sequence_metrics"] == first["sequence_metrics"]
+    assert run(seq, pred, out, dt=4, overwrite=True)["dt"] == 4
+
+
+def test_window_figures_are_of_ok_windows_only(seq, tmp_path, monkeypatch):
+    """The example figures are drawn of windows scored ok: not of a no_pixels one (whose record holds an AEE, NaN,
+    too), nor of a flagged one, evenly picked among the others."""
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V,
+                     status=["error: test" if k == 15 else "ok" for k in range(16)])
+    real = ev_mod._evaluate_window
+
+    def no_pixels_at_0(inp, k, *a):
+        rec = real(inp, k, *a)
+        if k == 0:
+            assert rec["status"] == "ok" and rec["aee"] is not None
+            rec.update(status="no_pixels", aee=float("nan"))
+        return rec
+
+    monkeypatch.setattr(ev_mod, "_evaluate_window", no_pixels_at_0)
+    m = run(seq, pred, tmp_path / "out", figures=3)
+    assert m["figures"] == ["figures/window_00001.png", "figures/window_00007.png", "figures/window_00014.png"]
+    # more figures asked for than there are ok windows: one of each
+    m = run(seq, pred, tmp_path / "all", figures=20)
+    assert m["figures"] == [f"figures/window_{k:05d}.png" for k in range(1, 15)]
+
+
+def test_the_window_figures_are_listed_before_the_depth_and_egomotion_ones(seq, tmp_path):
+    """metrics.json's figures: the window figures first, then those of the depth, the trajectory and the
+    egomotion errors (the order _evaluate_extras_and_draw documents)."""
+    with MvsecData(seq["data"]) as d:
+        windows = d.frame_windows(1)
+    w, v = body_velocities(windows)
+    pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V,
+                     extras={"depth_m": np.full((len(windows), H, W), 5.0, np.float32), "linear_velocity": v,
+                             "angular_velocity_rad_per_s": w})
+    figures = run(seq, pred, tmp_path / "out", figures=1)["figures"]
+    assert figures[0] == "figures/window_00000.png", figures
+    assert len(figures) > 2 and not any(f.startswith("figures/window_") for f in figures[1:]), figures
+    assert figures[-2:] == ["figures/trajectory.png", "figures/egomotion_errors.png"], figures
 
 
 def test_a_second_evaluation_into_the_same_folder_is_refused_while_one_runs(seq, tmp_path, monkeypatch):
@@ -1392,6 +1451,23 @@ def test_pred_event_indices_that_differ_warn(seq, tmp_path):
         assert r["n_pixels"] == count_pixels(seq["events"], r["t0_s"], r["t1_s"])
 
 
+def test_pred_without_event_indices_is_no_mismatch(seq, tmp_path):
+    """A result that holds no event indices (-1: a network's, a zero-flow reference's) is not said to differ from
+    the data file's ranges; one whose indices are -1 in some windows and the data's in the others neither."""
+    import warnings
+
+    with MvsecData(seq["data"]) as d:
+        windows = d.frame_windows(1)
+    none = make_pred(tmp_path / "none.h5", seq["data"], 1, lambda k, t0, t1: V, windows=[w[:2] for w in windows])
+    part = make_pred(tmp_path / "part.h5", seq["data"], 1, lambda k, t0, t1: V,
+                     windows=[w if k % 2 else (w[0], w[1], -1, -1) for k, w in enumerate(windows)])
+    for pred in (none, part):
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            m = run(seq, pred, tmp_path / pred.stem)
+        assert "notes" not in m and m["sequence_metrics"]["aee"] < 1e-4
+
+
 def test_section_that_the_gt_cannot_hold(seq, tmp_path):
     pred = make_pred(tmp_path / "p.h5", seq["data"], 1, lambda k, t0, t1: V)
     with pytest.raises(EvaluationError, match="section start frame 60 outside.*--all-windows"):
@@ -1598,3 +1674,11 @@ def test_depth_and_egomotion_are_scored_only_inside_the_evaluated_section(seq, t
     assert m["depth"] == {"10": pytest.approx(0.5), "20": pytest.approx(0.5), "30": pytest.approx(0.5)}
     assert m["depth_details"]["per_threshold"]["10"]["n_frames"] == inside.sum()
     assert m["egomotion"]["n_windows"] == inside.sum() and m["egomotion"]["arre_rad"] < 1e-6
+    # the windows whose depth alone is scored (no_motion_depth) likewise: the one that starts inside the section and
+    # ends past it is not
+    assert any(lo <= t0 < hi < t1 for t0, t1, *_ in windows)
+    still = make_pred(tmp_path / "s.h5", seq["data"], 1, lambda k, t0, t1: V, status=["no_motion_depth"] * len(windows),
+                      extras={"depth_m": depth.astype(np.float32)})
+    m = run(seq, still, tmp_path / "still")
+    assert m["depth_details"]["n_depth_only_windows"] == inside.sum()
+    assert m["depth"] == {"10": pytest.approx(0.5), "20": pytest.approx(0.5), "30": pytest.approx(0.5)}
