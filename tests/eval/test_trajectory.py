@@ -109,6 +109,55 @@ def test_a_flagged_window_the_chain_skips_does_not_restart_it(seq, tmp_path):
     np.testing.assert_allclose(e2[restart], g2[restart], rtol=0, atol=1e-12)
 
 
+def test_a_flagged_window_of_no_duration_restarts_the_chain(seq, tmp_path):
+    """A flagged window that starts where the chain's last window ended restarts the chain at the next window,
+    although that one starts where the chain ended too (a zero_duration window: the ends of the windows around it
+    alone gave no gap); the chain does not go on through the flagged window."""
+    with MvsecData(seq["data"], "left") as d:
+        windows, size = d.frame_windows(1), d.sensor_size
+    gt = MvsecGT(seq["gt"])
+    pts, poses = gt.pose_ts, gt.poses()
+    t_cut = windows[2][0]  # (a window [t_cut, t_cut] between windows 1 and 2)
+    spans = [(t0, t1, "ok") for t0, t1, _, _ in windows[:2]] + [(t_cut, t_cut, "zero_duration")] + [
+        (t0, t1, "ok") for t0, t1, _, _ in windows[2:]]
+    path = tmp_path / "z.h5"
+    specs = {k: ((3,), np.float64) for k in ("angular_velocity_rad_per_s", "linear_velocity")}
+    with ResultWriter(path, len(spans), size, {"method": "test"}, specs) as w:
+        for k, (t0, t1, status) in enumerate(spans):
+            w_k = v_k = np.zeros(3)
+            if status == "ok":  # (twice the GT speed: the estimate drifts from the GT)
+                rel = relative_pose(pose_at(pts, poses, t0), pose_at(pts, poses, t1))
+                w_k, v_k = pose_to_twist(rel[:3, :3], rel[:3, 3], t1 - t0)
+                v_k = 2.0 * v_k
+            w.write(k, WindowRecord(t0, t1, np.zeros((2, *size), np.float32), np.nan, np.nan, 0.0, 0, 0, status, -1,
+                                    -1, {"angular_velocity_rad_per_s": w_k, "linear_velocity": v_k}))
+    gt_xyz, est_xyz, ts = trajectory_from_result(path, seq["gt"])
+    # the start, the ends of windows 0 and 1, then the restart at t_cut and the ends of the windows after it
+    np.testing.assert_allclose(ts, [windows[0][0], windows[0][1], windows[1][1], t_cut]
+                               + [t1 for _, t1, _, _ in windows[2:]], rtol=0, atol=1e-9)
+    assert np.abs(est_xyz[2] - gt_xyz[2]).max() > 1e-3  # (the drift before the restart)
+    np.testing.assert_allclose(est_xyz[3], gt_xyz[3], rtol=0, atol=1e-12)  # restarted from the GT pose
+
+
+def test_the_comparison_figure_draws_the_gt_of_the_longest_chain(tmp_path, monkeypatch):
+    """save_trajectories_figure's GT curve (and times) are the longest chain's, whichever result gave it."""
+    import eval.trajectory as trajectory
+
+    drawn = {}
+
+    def capture(path, gt_xyz, estimates, t_gt_s=None, title=None):
+        drawn.update(gt=gt_xyz, t=t_gt_s, labels=list(estimates))
+        return path
+
+    monkeypatch.setattr(trajectory, "save_trajectory_comparison_figure", capture)
+    short = (np.zeros((2, 3)), np.ones((2, 3)), np.array([0.0, 1.0]))
+    long = (np.full((4, 3), 5.0), np.ones((4, 3)), np.arange(4.0))
+    for order in (("short", "long"), ("long", "short")):
+        chains = {name: {"short": short, "long": long}[name] for name in order}
+        trajectory.save_trajectories_figure(tmp_path / "t.png", chains)
+        assert drawn["gt"] is long[0] and drawn["t"] is long[2] and drawn["labels"] == list(order)
+
+
 def test_a_still_window_keeps_its_rotation(seq, tmp_path):
     """A ``no_motion`` window of a gyro-aided solve holds the gyro's angular velocity (its linear one zero):
     the chain turns by it there and goes on from the turned pose, without moving."""
