@@ -68,6 +68,13 @@ def test_an_evaluation_s_rotation_score_is_described(files, tmp_path, capsys):
     assert "\n  rotation: arre_rad 0.0123, n_windows 7\n" in out, out
     rc, out, _ = cli(capsys, "--json", tmp_path / "ev")
     assert rc == 0 and json.loads(out)["rotation"] == {"arre_rad": 0.0123, "n_windows": 7}
+    # an egomotion score: its ARPE, ARRE and the windows they are over (not its medians), and no rotation line
+    m["egomotion"] = {"arpe_deg": 1.5, "arre_rad": 0.02, "arre_norm": "angle", "n_windows": 9, "arpe_median_deg": 1.0}
+    (tmp_path / "ev" / "metrics.json").write_text(json.dumps(m))
+    rc, out, err = cli(capsys, tmp_path / "ev")
+    assert rc == 0 and "\n  egomotion: arpe_deg 1.5, arre_rad 0.02, n_windows 9\n" in out and "rotation:" not in out
+    rc, out, _ = cli(capsys, "--json", tmp_path / "ev")
+    assert rc == 0 and json.loads(out)["egomotion"] == {"arpe_deg": 1.5, "arre_rad": 0.02, "n_windows": 9}
 
 
 def test_an_evaluation_that_scored_no_flow_says_so(files, tmp_path, capsys):
@@ -120,6 +127,11 @@ def test_counts_of_one_are_singular(tmp_path, capsys):
              sensor_size=np.array([4, 8]))
     rc, out, err = cli(capsys, two)
     assert rc == 0 and "\n  2 events, " in out, (out, err)
+    zero = tmp_path / "zero.npz"  # (and none the plural)
+    np.savez(zero, t=np.array([], float), x=np.array([], float), y=np.array([], float), p=np.array([], int),
+             sensor_size=np.array([4, 8]))
+    rc, out, err = cli(capsys, zero)
+    assert rc == 0 and "\n  0 events, 4 x 8 (H x W)" in out, (out, err)
 
 
 def test_json_is_strict_and_matches_the_files(files, capsys):
@@ -582,6 +594,11 @@ def test_an_unfinished_evaluation_counts_no_cut_last_line(tmp_path, capsys):
     assert json.loads(out)["windows_done"] == 2
     rc, out, err = cli(capsys, tmp_path / "ev")
     assert rc == 0 and "ev: an unfinished evaluation: 2 windows done;" in out, (out, err)
+    # a window recorded twice is one window done, and a line that is no record of a window none (cmax evaluate's
+    # _Parts rule)
+    (parts / "windows.jsonl").write_text('{"k": 0}\n{"k": 0}\n{"aee": 2.0}\n[1]\n{"k": "x"}\n{"k": 1}\n')
+    rc, out, err = cli(capsys, "--json", tmp_path / "ev")
+    assert rc == 0 and json.loads(out)["windows_done"] == 2, (out, err)
 
 
 def test_an_evaluations_parts_folder_itself_is_described(tmp_path, capsys, files):
