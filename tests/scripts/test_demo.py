@@ -474,3 +474,63 @@ def test_a_ctrl_c_that_came_back_as_another_error_is_an_interrupt(tmp_path, caps
     monkeypatch.setattr(scripts.cli, "load_results", bug)
     with pytest.raises(SystemError, match="a bug"):  # not an interrupt: its traceback is kept
         scripts.cli.main(["tables", str(tmp_path)])
+
+
+def test_the_steps_of_a_sequence_and_the_options_they_are_given(tmp_path, monkeypatch):
+    """Which subcommands a sequence runs, with which windows and event counts (the slow demo tests only see the
+    tables these make): the patch solver's dt = 1 on 15,000 events at least (dt = 4 on its own), the network on
+    15,000 events indoors at dt = 1 and 30,000 otherwise, the egomotion solvers only with a calibration and the
+    stereo one only with right-camera events; each result is evaluated under its (method, dt)."""
+    import scripts.demo as demo
+
+    calls, evaluated = [], {}
+    monkeypatch.setattr(demo, "_cmax", lambda args, what, allowed=(0,): calls.append(list(args)) or 0)
+    monkeypatch.setattr(demo, "_zero_result", lambda like, out: out)
+    monkeypatch.setattr(demo, "_evaluate_all", lambda name, paths, results, *rest: evaluated.update(results))
+
+    def option(args, name):
+        return args[args.index(name) + 1] if name in args else None
+
+    for name, calib, right in (("sim_indoor_flying", tmp_path / "calib", True),
+                               ("sim_outdoor_driving", tmp_path / "calib", False), ("indoor_flying1", None, True)):
+        calls.clear()
+        evaluated.clear()
+        monkeypatch.setattr(demo, "_has_right_events", lambda data, right=right: right)
+        out = tmp_path / name
+        results = demo._run_sequence(name, {"data": tmp_path / "d.hdf5", "calib": calib}, out, tmp_path / "c.pt", 3,
+                                     False, False, 1)
+        solves = [a for a in calls if a[0] == "solve"]
+        patch = {option(a, "--dt"): a for a in solves if option(a, "--method") is None}
+        assert option(patch["1"], "--min-window-events") == "15000" and "--min-window-events" not in patch["4"]
+        assert all(option(a, "--jobs") == "3" and "--no-progress" in a for a in solves)
+        methods = sorted(option(a, "--method") for a in solves if option(a, "--method"))
+        assert methods == (["egomotion", "stereo-egomotion"] if calib and right else ["egomotion"] if calib else [])
+        assert all(option(a, "--dt") == "4" and option(a, "--calib") == str(calib) for a in solves
+                   if option(a, "--method"))
+        nets = {option(a, "--dt"): option(a, "--num-events") for a in calls if a[0] == "predict"}
+        assert nets == {"1": "15000" if name.startswith("sim_indoor") or name == "indoor_flying1" else "30000",
+                        "4": "30000"}
+        expected = {(demo.METHOD_PATCH, 1), (demo.METHOD_PATCH, 4), (demo.METHOD_ZERO, 1), (demo.METHOD_ZERO, 4),
+                    (demo.METHOD_NET, 1), (demo.METHOD_NET, 4)}
+        expected |= {(demo.METHOD_EGO, 4)} if calib else set()
+        expected |= {(demo.METHOD_STEREO, 4)} if calib and right else set()
+        assert set(results) == expected and evaluated == results
+        assert results[(demo.METHOD_PATCH, 1)] == out / "runs" / name / "patch_dt1.h5"
+
+
+def test_an_evaluation_step_is_given_the_windows_figures_and_dt_asked_for(tmp_path, monkeypatch, capsys):
+    """``--all-windows`` and the figure count reach ``cmax evaluate``; its status 1 (no window scored) is a note,
+    not a failure."""
+    import scripts.demo as demo
+
+    calls = []
+    monkeypatch.setattr(demo, "_cmax", lambda args, what, allowed=(0,): calls.append((list(args), allowed)) or 1)
+    paths = {"data": tmp_path / "d.hdf5", "gt": tmp_path / "g.hdf5"}
+    for all_windows in (True, False):
+        calls.clear()
+        demo._evaluate("seq", paths, tmp_path / "p.h5", 4, demo.METHOD_PATCH, tmp_path / "ev", False, all_windows, 2)
+        (args, allowed), = calls
+        assert args[:1] == ["evaluate"] and ("--all-windows" in args) == all_windows and "--no-progress" in args
+        assert args[args.index("--dt") + 1] == "4" and args[args.index("--figures") + 1] == "2"
+        assert args[args.index("--sequence") + 1] == "seq" and 1 in allowed
+    assert "no window could be scored" in capsys.readouterr().out
