@@ -199,6 +199,21 @@ def _seconds_warning(key: str, ends) -> list[str]:
     return [] if problem is None else [f"{key}: {problem}"]
 
 
+def _narrow_time_warning(key: str, dtype, ends) -> list[str]:
+    """``["KEY: times stored as float32 are ... s apart ...; store ... as float64 (cmax solve refuses / warns of
+    this file)"]`` where times of a float ``dtype`` narrower than float64 are, at the larger of ``ends``, coarser
+    than :class:`cmax.mvsec.MvsecData` takes without a word (its rule, :func:`cmax.events.time_resolution_rule`:
+    refused over a millisecond apart, warned of over a microsecond), else ``[]``."""
+    from cmax.events import TIME_STEP_ERROR_S, TIME_STEP_WARN_S, float_time_step
+
+    t_max, step = float_time_step(dtype, ends)
+    if step <= TIME_STEP_WARN_S:
+        return []
+    what = "refuses" if step > TIME_STEP_ERROR_S else "warns of"
+    return [f"{key}: times stored as {dtype} are {step:.3g} s apart at t = {t_max:.6g} s; store the events as "
+            f"float64 (cmax solve {what} this file)"]
+
+
 def _mvsec_data(path: Path, f: h5py.File) -> dict:
     from cmax.events import mvsec_shape_hint
 
@@ -222,6 +237,9 @@ def _mvsec_data(path: Path, f: h5py.File) -> dict:
             if not seconds:
                 warnings += _rate_warning(f"davis/{cam}/events", entry["events"], entry["first_s"], entry["last_s"],
                                           "s", "MVSEC files hold seconds (cmax solve notes it too)")
+            if ev.dtype.kind == "f" and ev.dtype.itemsize < 8:  # (cmax.mvsec.MvsecData's rule for narrow times)
+                warnings += _narrow_time_warning(f"davis/{cam}/events", ev.dtype,
+                                                 (entry["first_s"], entry["last_s"]))
         if isinstance(group.get("image_raw"), h5py.Dataset):
             img = _shaped(path, group["image_raw"], 3, "(M, H, W)")
             entry["sensor_size"] = [int(v) for v in img.shape[1:3]]

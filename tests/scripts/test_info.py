@@ -717,3 +717,32 @@ def test_a_result_without_a_method_attribute_says_so(files, tmp_path, capsys):
     rc, out, err = cli(capsys, pred)
     assert rc == 0, err
     assert out.splitlines()[0] == f"{pred}: result file, no method attribute" and "None" not in out
+
+
+def test_an_mvsec_files_float32_times_are_warned_of(tmp_path, capsys):
+    """An MVSEC file whose events are float32: cmax solve refuses its times where they are over a millisecond
+    apart (MVSEC's epoch seconds: 128 s) and warns of them over a microsecond; cmax info said nothing. Its
+    warning lines now say which, and float32 times near 0 (spaced under a microsecond) get none."""
+    n = 2000
+    rows = np.stack([np.arange(n) % 8, np.zeros(n), 1.5e9 + np.arange(n) * 5e-5, np.ones(n)], axis=1)
+    data = tmp_path / "f32_data.hdf5"
+    with h5py.File(data, "w") as f:
+        f["davis/left/events"] = rows.astype(np.float32)
+        near = rows.copy()
+        near[:, 2] = 0.5 + np.arange(n) * 5e-5  # (float32 spacing at 0.6 s: 6e-8 s)
+        f["davis/right/events"] = near.astype(np.float32)
+    rc, out, err = cli(capsys, data)
+    assert rc == 0, err
+    lines = out.splitlines()
+    assert ("  warning: davis/left/events: times stored as float32 are 128 s apart at t = 1.5e+09 s; store the events "
+            "as float64 (cmax solve refuses this file)") in lines, out
+    assert not any("davis/right/events: times stored" in line for line in lines), out
+    with h5py.File(data, "r+") as f:
+        del f["davis/left/events"]
+        mid = rows.copy()
+        mid[:, 2] = 30.0 + np.arange(n) * 5e-5  # (float32 spacing at 30 s: 1.9e-6 s)
+        f["davis/left/events"] = mid.astype(np.float32)
+    rc, out, err = cli(capsys, data)
+    assert rc == 0, err
+    assert any(line.startswith("  warning: davis/left/events: times stored as float32 are 1.91e-06 s apart at t = 30.1")
+               and line.endswith("(cmax solve warns of this file)") for line in out.splitlines()), out
