@@ -189,3 +189,57 @@ def test_the_wrapper_refuses_bad_settings_when_made():
     with pytest.raises(TypeError, match="FlickerFiltered.solver must be a solver"):
         FlickerFiltered(None, 120.0)
     assert FlickerFiltered(solver, 120, min_events=2, min_coherence=1.0).frequency_hz == 120
+
+
+def _pixel_events(pixels, sensor=(8, 8)):
+    """Events from ``{(x, y): [(t_s, p), ...]}`` sorted by time."""
+    rows = sorted((t, x, y, p) for (x, y), evs in pixels.items() for t, p in evs)
+    t, x, y, p = (np.array(c) for c in zip(*rows, strict=True))
+    return from_arrays(x, y, t, p, sensor, time_unit="s")
+
+
+def test_flicker_pixels_thresholds_are_inclusive_and_need_both_polarities():
+    """Each of flicker_pixels' tests holds at its bound (>= min_events, >= min_coherence, >= min_periods periods,
+    two events of each polarity); a pixel one event short of a polarity is no lamp, however coherent."""
+    f = 100.0
+    period = 1.0 / f
+    # ON at 0 and 1 period, OFF at 0.5 and 1.5 periods: coherence 1, 4 events over exactly 1.5 periods
+    lamp = [(0.0, 1), (period, 1), (0.5 * period, -1), (1.5 * period, -1)]
+    one_off = [(0.0, 1), (period, 1), (2 * period, 1), (1.5 * period, -1)]  # 3 ON, 1 OFF
+    one_on = [(0.0, 1), (0.5 * period, -1), (1.5 * period, -1), (2.5 * period, -1)]  # 1 ON, 3 OFF
+    ev = _pixel_events({(1, 1): lamp, (3, 1): one_off, (5, 1): one_on})
+    c, n = flicker_coherence(ev, f)
+    assert c[1, 1] == 1.0 and n[1, 1] == 4
+    mask = flicker_pixels(ev, f, min_events=4, min_coherence=1.0, min_periods=1.5)
+    assert mask[1, 1]  # each test exactly at its bound
+    assert not mask[1, 3] and not mask[1, 5]  # one event of a polarity: not flickering
+    assert mask.sum() == 1
+    assert not flicker_pixels(ev, f, min_events=5, min_coherence=1.0, min_periods=1.5)[1, 1]
+    assert not flicker_pixels(ev, f, min_events=4, min_coherence=1.0, min_periods=1.6)[1, 1]
+
+
+def test_detection_ties_go_to_the_first_candidate_and_a_score_at_the_threshold_is_trusted():
+    """Candidates scoring alike: the first (the lowest of the default list) is taken; a detection scoring exactly
+    min_detection_score is trusted (only a score below it removes nothing)."""
+    ev = _pixel_events({(2, 2): [(0.0, 1), (0.0, 1), (0.0, -1), (0.0, 1)]})  # one time: any frequency alike
+    assert detect_flicker_frequency(ev, [100.0, 120.0, 150.0]) == (100.0, 0.5)
+    ev, lamp, _ = _with_lamp()
+    f, score = detect_flicker_frequency(ev)
+    kept, mask, f2 = remove_flicker(ev, min_detection_score=score)
+    assert f2 == f and mask[lamp].mean() >= 0.95 and len(kept) < len(ev)
+
+
+def test_detection_uses_the_busiest_fraction_of_the_pixels():
+    """The score is over the busiest ``ceil(busiest_fraction * active pixels)`` pixels (at least one): with two
+    pixels, 0.02 takes the busier one only, 0.75 takes both."""
+    period = 1.0 / 100.0
+    busy = [(k * period, 1) for k in range(6)] + [((k + 0.5) * period, -1) for k in range(6)]  # 12, at 100 Hz
+    quiet = [(k / 150.0, 1) for k in range(4)] + [((k + 0.5) / 150.0, -1) for k in range(4)]  # 8, at 150 Hz
+    both = _pixel_events({(1, 1): busy, (4, 4): quiet})
+    busy_only = _pixel_events({(1, 1): busy})
+    cands = [100.0, 150.0]
+    assert detect_flicker_frequency(both, cands, busiest_fraction=0.02) == detect_flicker_frequency(busy_only, cands)
+    assert detect_flicker_frequency(busy_only, cands) == (100.0, 1.0)
+    f, score = detect_flicker_frequency(both, cands, busiest_fraction=0.75)
+    assert (f, score) == detect_flicker_frequency(both, cands, busiest_fraction=1.0)
+    assert score < 1.0  # the quiet pixel's events are counted too
