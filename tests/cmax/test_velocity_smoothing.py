@@ -286,3 +286,34 @@ def test_result_file_settings_are_real_numbers_checked_before_the_file_is_read(t
     assert path.read_bytes() == before
     smooth_result_velocities(path, 1, refine=refine, max_loss_increase=0)  # (ints: fine)
     assert read_result(path).attrs["post_processing"]["velocity_smoothing_max_loss_increase"] == 0.0
+
+
+def test_the_window_edges_of_the_mean_by_hand():
+    """By hand (sigma 1 s): a window exactly 3 sigma away takes part (weight exp(-4.5)); a window without a finite
+    centre neither takes part nor changes; unit directions whose mean is zero keep their own."""
+    t = np.array([0.0, 3.0, np.nan, 10.0, 10.0])
+    v = np.array([[1.0, 0, 0], [0, 1.0, 0], [5.0, 5.0, 5.0], [1.0, 0, 0], [-1.0, 0, 0]])
+    out = smooth_velocities(t, v, np.ones(5, bool), 1.0)
+    g = np.exp(-4.5)
+    np.testing.assert_allclose(out[0], [1 / (1 + g), g / (1 + g), 0.0])
+    np.testing.assert_allclose(out[1], [g / (1 + g), 1 / (1 + g), 0.0])
+    np.testing.assert_array_equal(out[2], v[2])  # NaN centre: its own velocity, and no weight for the others
+    np.testing.assert_array_equal(out[3:], [[0.0, 0, 0], [0.0, 0, 0]])  # opposite metric velocities: mean zero
+    unit = smooth_velocities(t, v, np.ones(5, bool), 1.0, unit=True)
+    np.testing.assert_array_equal(unit[3:], v[3:])  # a zero mean has no direction: each keeps its own
+    np.testing.assert_allclose(np.linalg.norm(unit[:2], axis=1), 1.0)
+
+
+def test_a_refined_loss_exactly_at_the_tolerance_is_kept(tmp_path):
+    """``loss_after`` at most ``max_loss_increase`` above the window's own: a loss exactly at the bound is kept."""
+    path, res = _result(tmp_path / "r.h5")
+    bound = 0.5 * (1.0 + 0.02)
+
+    def refine(k, omega, velocity):
+        loss = bound if k == 0 else np.nextafter(bound, 1.0)  # window 0 at the bound, the others just above
+        return omega, velocity, loss, np.zeros((2, 4, 5), np.float32)
+
+    smooth_result_velocities(path, 0.1, refine=refine)
+    r = read_result(path, load_flow=False)
+    np.testing.assert_array_equal(r.extras["smoothing_refined"], [1, 0, 0, 0, 0, -1])
+    assert r.loss_after[0] == bound
