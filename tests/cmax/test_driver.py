@@ -962,3 +962,47 @@ def test_windows_of_an_array_are_held_to_the_time_rule_and_whole_indices():
             as_windows([(0.0, 0.03, 0, 1), bad])
     with pytest.raises(DriverError, match=r"window 0: t1_s = .* is float32"):  # (Window objects alike)
         as_windows([Window(0.0, np.float32(1.5e9), 0, 4)])
+
+
+def test_solve_range_by_hand():
+    """The ``min_window_events`` events centred on a short window, by hand: centre ``(e0 + e1) // 2``, start
+    ``centre - m // 2`` kept in ``[0, N - m]``; a window of exactly ``m`` events, and a source of fewer, as they are;
+    a source of exactly ``m`` events gives all of them."""
+    from cmax.driver import solve_range
+
+    assert solve_range(101, 104, 1000, 10) == (97, 107)  # centre 102 (not 103): 102 - 5
+    assert solve_range(100, 104, 1000, 10) == (97, 107)
+    assert solve_range(0, 3, 1000, 10) == (0, 10)  # centre 1: start -4 kept at 0
+    assert solve_range(2, 4, 1000, 10) == (0, 10)
+    assert solve_range(995, 999, 1000, 10) == (990, 1000)  # kept inside the source
+    assert solve_range(200, 210, 1000, 10) == (200, 210)  # exactly m: its own
+    assert solve_range(3, 5, 10, 10) == (0, 10)  # the source holds exactly m: all of it
+    assert solve_range(3, 5, 9, 10) == (3, 5)  # fewer than m in the source: its own
+    assert solve_range(3, 5, 1000, 0) == (3, 5)  # off
+
+
+def test_a_window_of_exactly_min_events_is_solved():
+    events = _events(3000)
+    source = InMemorySource(events)
+    window = Window(float(events.t[100]), float(events.t[150]), 100, 150)
+    assert solve_window(fake_solver, source, window, SIZE, min_events=50).status == "ok"
+    assert solve_window(fake_solver, source, window, SIZE, min_events=51).status == "too_few_events"
+
+
+def test_a_part_of_another_window_is_damaged(tmp_path):
+    """A resume reuses a part only where it holds the same window: its t0, t1, first and last event index, and
+    flow shape; each one differing makes it damaged (solved again)."""
+    from cmax.driver import check_parts
+
+    ev = _events()
+    windows = windows_by_time(ev, 0.05)
+    out = tmp_path / "r.h5"
+    run_windows(fake_solver, InMemorySource(ev), windows, out, progress=False, keep_parts=True)
+    parts = parts_dir_for(out)
+    assert check_parts(parts, windows, SIZE) == (set(range(len(windows))), [])
+    w = windows[1]
+    for changed in (dataclasses.replace(w, t0_s=w.t0_s + 1e-9), dataclasses.replace(w, t1_s=w.t1_s + 1e-9),
+                    dataclasses.replace(w, e0=w.e0 + 1), dataclasses.replace(w, e1=w.e1 + 1)):
+        other = [*windows[:1], changed, *windows[2:]]
+        assert check_parts(parts, other, SIZE) == (set(range(len(windows))) - {1}, [1]), changed
+    assert check_parts(parts, windows, (SIZE[0], SIZE[1] + 1)) == (set(), list(range(len(windows))))
