@@ -513,3 +513,37 @@ def test_lazy_extras_leave_the_per_window_maps_on_the_disk(tmp_path):
     for index in (slice(0, 2), [0, 1], 1.0, True):  # (one window a read: no slice of the whole)
         with pytest.raises(TypeError, match="one window at a time"):
             arr[index]
+
+
+def test_window_indices_at_both_ends(tmp_path):
+    """A WindowArray takes -K (the first window) and refuses -K - 1; the writer and update_result refuse an index
+    of K and of -1 (the last window, rewritten unsaid) with a ResultFileError naming the range."""
+    depth = np.arange(K * H * W, dtype=np.float32).reshape(K, H, W)
+    res = dataclasses.replace(_result(), extras={**_result().extras, "inverse_depth": depth})
+    path = write_result(tmp_path / "r.h5", res)
+    arr = read_result(path, load_flow=False, lazy_extras=True).extras["inverse_depth"]
+    np.testing.assert_array_equal(arr[-K], depth[0])
+    with pytest.raises(IndexError, match=r"window -5 outside \[0, 4\)"):
+        arr[-K - 1]
+    record = WindowRecord(0.0, 1.0, np.zeros((2, H, W)), 1.0, 1.0, 0.0, 0, 2, "ok", 0, 2)
+    with ResultWriter(tmp_path / "w.h5", 2, (H, W)) as writer:
+        for k in (2, -1):
+            with pytest.raises(ResultFileError, match=rf"window index {k} outside \[0, 2\)"):
+                writer.write(k, record)
+        writer.write(0, record)
+        writer.write(1, record)
+    before = read_result(path).loss_after.copy()
+    for j in (K, -1):
+        with pytest.raises(ResultFileError, match=f"loss_after: window {j} of shape"):
+            update_result(path, rows=[("loss_after", j, 0.25)])
+    np.testing.assert_array_equal(read_result(path).loss_after, before)
+
+
+def test_summarize_skips_zero_losses_and_lists_only_messages():
+    """The mean loss reduction leaves out ok windows with ``loss_before`` 0 (no reduction to speak of, a division
+    by zero); ``first_messages`` holds only the statuses carrying a message (``error: ...``), not the plain ones."""
+    r = _result()
+    r.loss_before[2] = 0.0
+    s = summarize(r)
+    assert s["mean_loss_reduction"] == pytest.approx(1 - 0.5 / r.loss_before[0], rel=1e-12)
+    assert s["first_messages"] == {"error": (3, "error: RuntimeError: b\u00e4d")}
