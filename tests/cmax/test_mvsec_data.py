@@ -519,3 +519,49 @@ def test_search_time_refuses_float32_times_of_the_absolute_clock(tmp_path):
     e = data.events_between_times(np.float64(t0), t1)
     np.testing.assert_array_equal(e.t, t[(t >= t0) & (t < t1)])
     data.close()
+
+
+def _with_inds(path, inds):
+    def edit(f):
+        del f["davis/left/image_raw_event_inds"]
+        f["davis/left/image_raw_event_inds"] = inds
+
+    _edit(path, edit)
+
+
+def test_an_index_at_an_event_on_the_frame_time_disagrees(tmp_path):
+    """``image_raw_event_inds`` is the last event *before* each frame (``searchsorted(t, ts) - 1``): an index of an
+    event exactly at the frame time (``searchsorted(t, ts, 'right') - 1``, which put that event in the window
+    ending there) disagrees, and the windows come from the event times."""
+    path, ev, ts, _, _ = _sequence(tmp_path, right=False)
+    t = ev[:, 2]
+    right = np.searchsorted(t, ts, side="right") - 1
+    assert np.flatnonzero(right != np.searchsorted(t, ts) - 1).tolist() == [4]  # only the frame on an event time
+    _with_inds(path, right)
+    with MvsecData(path) as data, pytest.warns(UserWarning, match=r"frame 4: index \d+ is not the last event"):
+        windows = data.frame_windows(1)
+    assert windows == [(ts[i], ts[i + 1], np.count_nonzero(t < ts[i]), np.count_nonzero(t < ts[i + 1]))
+                       for i in range(len(ts) - 1)]
+
+
+def test_an_index_past_the_last_event_at_one_frame_disagrees(tmp_path):
+    """An index of N (no such event) at the last frame, the others right: that frame disagrees (it is not read
+    as an event index), and the windows come from the event times."""
+    path, ev, ts, _, _ = _sequence(tmp_path, right=False)
+    t = ev[:, 2]
+    inds = np.searchsorted(t, ts) - 1
+    inds[-1] = len(t)
+    _with_inds(path, inds)
+    with MvsecData(path) as data, pytest.warns(UserWarning, match=rf"frame {len(ts) - 1}: index {len(t)} is not"):
+        windows = data.frame_windows(2)
+    assert windows[-1] == (ts[-3], ts[-1], np.count_nonzero(t < ts[-3]), np.count_nonzero(t < ts[-1]))
+
+
+def test_events_between_equal_times_are_none(tmp_path):
+    path, ev, _, _, _ = _sequence(tmp_path, right=False)
+    t = ev[:, 2]
+    with MvsecData(path) as data:
+        assert len(data.events_between_times(t[10], t[10])) == 0
+        assert len(data.events_between_times(t[10], np.nextafter(t[10], np.inf))) == np.count_nonzero(t == t[10])
+        with pytest.raises(ValueError, match="before its start"):
+            data.events_between_times(t[10], t[9] - 1e-3)
