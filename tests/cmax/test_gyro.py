@@ -403,3 +403,22 @@ def test_still_start_of_bad_samples_is_none():
     # two still blocks of two samples, one of one, then a gap of 5e20 blocks
     tiny = np.array([0.0, 1.0, 2.0, 3.0, 4.0, 1e15 * 2.0**20]) * 2.0**-20
     assert still_start(np.zeros((6, 3)), tiny, 2.0**-19, 0.0) == pytest.approx(2.0**-18, abs=1e-9)
+
+
+def test_a_gap_of_exactly_max_gap_s_is_bridged_and_still_spans_are_closed():
+    """A gap between two samples of exactly ``max_gap_s`` is no gap (``<=``), for a window and an instant in it;
+    ``still_bias`` takes the samples at both ends of its span, and needs two of them whatever ``min_samples``."""
+    ts = np.array([0.0, 0.25, 0.5, 1.0])
+    rates = np.array([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0], [0.3, 0.0, 0.0], [0.3, 0.0, 0.0]])
+    g = GyroRotation(rates, ts, max_gap_s=0.5)
+    assert g.covers(0.6, 0.9) and g.covers(0.75, 0.75)
+    np.testing.assert_allclose(g(0.6, 0.9), [0.3, 0.0, 0.0])
+    np.testing.assert_allclose(g(0.75, 0.75), [0.3, 0.0, 0.0])
+    shorter = GyroRotation(rates, ts, max_gap_s=0.4999)
+    assert not shorter.covers(0.6, 0.9) and not shorter.covers(0.75, 0.75)
+    mean, spread, n = g.still_bias(0.25, 0.5, min_samples=2)
+    assert n == 2
+    np.testing.assert_allclose(mean, [0.2, 0.0, 0.0])
+    assert spread == pytest.approx(0.1)
+    with pytest.raises(GyroError, match=r"holds 1 gyro samples .* at least 2 are needed"):
+        g.still_bias(0.2, 0.3, min_samples=1)
