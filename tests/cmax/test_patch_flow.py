@@ -772,3 +772,13 @@ def test_a_hot_pixel_does_not_hide_the_motion():
     for bad in (-1.0, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="hot_pixel_factor"):
             PatchFlowConfig(hot_pixel_factor=bad)
+
+
+def test_a_window_on_exactly_min_pixels_pixels_is_solved():
+    """``min_pixels``: at least that many distinct pixels; a window on exactly that many is solved."""
+    xs = np.repeat([3.0, 9.0, 15.0, 21.0, 27.0], 4)
+    ev = from_arrays(xs, np.full(xs.size, 20.0), np.linspace(0.001, 0.009, xs.size), np.tile([1, -1], 10),
+                     sensor_size=SHAPE)
+    for min_pixels, status in ((5, "ok"), (6, "too_few_pixels")):
+        solver = PatchFlowSolver(SHAPE, PatchFlowConfig(min_events=2, min_pixels=min_pixels))
+        assert solver.solve(ev, 0.0, 0.01).status == status
