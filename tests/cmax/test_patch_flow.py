@@ -782,3 +782,14 @@ def test_a_window_on_exactly_min_pixels_pixels_is_solved():
     for min_pixels, status in ((5, "ok"), (6, "too_few_pixels")):
         solver = PatchFlowSolver(SHAPE, PatchFlowConfig(min_events=2, min_pixels=min_pixels))
         assert solver.solve(ev, 0.0, 0.01).status == status
+
+
+def test_a_boundary_block_switches_only_for_its_gain(windows):
+    """``refine_min_gain``: a block takes a patch centre's flow only where that lowers its score by that fraction;
+    at 1 (a score below zero) no block switches and the dense field is the unrefined one."""
+    win = windows["piecewise"]
+    off = PatchFlowSolver(SHAPE, PatchFlowConfig(refine_block_px=0)).solve(win.events, win.t0_s, win.t1_s)
+    full = PatchFlowSolver(SHAPE, PatchFlowConfig(refine_min_gain=1.0)).solve(win.events, win.t0_s, win.t1_s)
+    np.testing.assert_array_equal(full.flow_px_per_s, off.flow_px_per_s)
+    some = PatchFlowSolver(SHAPE, PatchFlowConfig(refine_min_gain=0.0)).solve(win.events, win.t0_s, win.t1_s)
+    assert np.any(some.flow_px_per_s != off.flow_px_per_s)
