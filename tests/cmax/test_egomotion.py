@@ -632,3 +632,26 @@ def test_the_6dof_flow_start_filters_hot_pixels_by_the_egomotion_config_alone(mo
         EgomotionSolver(CAM, EgomotionConfig(hot_pixel_factor=factor, rigid_max_iter=(2, 2))).solve(
             win.events, win.t0_s, win.t1_s)
         assert factors and set(factors) == {0.0}, factors  # (the flow start: no filter of its own)
+
+
+def test_a_loss_exactly_min_improvement_lower_is_no_motion():
+    """``min_improvement``: the rotation is kept only where its loss is *more* than that fraction below zero
+    motion's; a loss exactly at ``loss_before * (1 - min_improvement)`` is no_motion."""
+    ev = _field_window(rigid_flow_dense(CAM, np.array([0.03, -0.02, 0.04])), seed=3)
+    a = RotationSolver(CAM).solve(ev, 0.0, 1.0)
+    assert a.status == "ok"
+    before, after = a.loss_before, a.loss_after
+    # the fraction whose bound is the solved loss itself, to the last bit
+    at = 1.0 - after / before
+    for _ in range(64):
+        if before * (1.0 - at) == after:
+            break
+        at = np.nextafter(at, 1.0 if before * (1.0 - at) > after else 0.0)
+    assert before * (1.0 - at) == after
+    r = RotationSolver(CAM, EgomotionConfig(min_improvement=float(at))).solve(ev, 0.0, 1.0)
+    assert r.status == "no_motion" and r.loss_after == before and np.all(r.angular_velocity_rad_per_s == 0)
+    below = float(np.nextafter(at, 0.0))
+    while before * (1.0 - below) <= after:
+        below = float(np.nextafter(below, 0.0))
+    r = RotationSolver(CAM, EgomotionConfig(min_improvement=below)).solve(ev, 0.0, 1.0)
+    assert r.status == "ok" and r.loss_after == after
