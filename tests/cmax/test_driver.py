@@ -1006,3 +1006,21 @@ def test_a_part_of_another_window_is_damaged(tmp_path):
         other = [*windows[:1], changed, *windows[2:]]
         assert check_parts(parts, other, SIZE) == (set(range(len(windows))) - {1}, [1]), changed
     assert check_parts(parts, windows, (SIZE[0], SIZE[1] + 1)) == (set(), list(range(len(windows))))
+
+
+def test_an_error_status_is_cut_only_past_its_limit():
+    """A window's error status holds up to 300 characters whole; a longer one is cut to 297 and "..."."""
+    events = _events(3000)
+    window = Window(float(events.t[0]), float(events.t[100]), 0, 100)
+    prefix = "error: RuntimeError: "
+    for length, expected in ((300, None), (301, 300)):
+        message = "x" * (length - len(prefix))
+
+        def failing(*args, message=message):
+            raise RuntimeError(message)
+
+        status = solve_window(failing, InMemorySource(events), window, SIZE).status
+        if expected is None:
+            assert status == prefix + message
+        else:
+            assert len(status) == expected and status == (prefix + message)[:297] + "..."
