@@ -439,3 +439,12 @@ def test_a_header_claiming_an_image_beyond_memory_is_a_png_error():
     data = b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", body) + chunk(b"IEND", b"")
     with pytest.raises(PngError, match="big.png: corrupt PNG: the IDAT data decompress to 10 bytes, not the"):
         decode_png(data, "big.png")
+
+
+def test_chunk_type_letters_are_the_four_ascii_letter_ranges_and_nothing_else(tmp_path):
+    """A chunk type is four ASCII letters, A-Z (65-90) or a-z (97-122): the ends of both ranges are letters (an
+    ancillary chunk named with them is skipped), the bytes just outside them ('@', '[', '`', '{') are not."""
+    for name in (b"aAZz", b"zZaA"):
+        assert decode_png(naive_png(SMALL, extra_chunks=[(name, b"x")])).tolist() == SMALL.tolist(), name
+    for bad in (b"a@bc", b"a[bc", b"a`bc", b"a{bc"):
+        _refused(_png(tmp_path, naive_png(SMALL, extra_chunks=[(bad, b"x")])), "invalid chunk type", repr(bad))
