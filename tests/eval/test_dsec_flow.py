@@ -319,3 +319,48 @@ def test_tables_out_is_not_one_of_the_score_files(tmp_path, capsys):
         out, err = capsys.readouterr()
         assert "the tables are made from; name another file" in err and not out
         assert scores.read_bytes() == before
+
+
+def test_encoding_range_ends_exactly_at_0_and_65535():
+    """The codes 0 and 65535 (-256 px and 255.9921875 px) are written as they are, without a warning; one 128th
+    of a pixel beyond either end is clipped to it and counted."""
+    flow = np.array([-256.0, 255.9921875]).reshape(2, 1, 1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        a = encode_flow_png(flow)
+    assert (int(a[0, 0, 0]), int(a[0, 0, 1])) == (0, 65535)
+    flow = np.array([-256.0078125, 256.0]).reshape(2, 1, 1)
+    with pytest.warns(UserWarning, match="2 flow value"):
+        a = encode_flow_png(flow)
+    assert (int(a[0, 0, 0]), int(a[0, 0, 1])) == (0, 65535)
+
+
+def test_an_error_of_exactly_n_pixels_is_not_above_n():
+    """nPE counts the pixels whose endpoint error is above n px: errors of exactly 1, 2 and 3 px (exact in binary)
+    are within their own threshold."""
+    gt = np.zeros((2, 1, 4))
+    pred = np.array([[[1.0, 2.0, 0.0, 3.5]], [[0.0, 0.0, 3.0, 0.0]]])
+    s = flow_errors(pred, gt, np.ones((1, 4), dtype=bool))
+    assert (s["n"], s["over_1"], s["over_2"], s["over_3"]) == (4, 3, 2, 1)
+    assert s["epe_sum"] == 9.5
+
+
+def test_result_windows_match_the_gt_spans_to_one_microsecond_either_way(tmp_path):
+    """A result window whose start and end are each within 1 us of a GT window's (either side) is that window's;
+    2 us off at either end, it is not."""
+    spans, gts, valids, preds, rates = _case(tmp_path, seed=7)
+    gt = _gt_folder(tmp_path, gts, valids, spans)
+    shifted = [(spans[0][0] - 1, spans[0][1] + 1), (spans[1][0] + 1, spans[1][1] - 1),
+               (spans[2][0] - 2, spans[2][1]), (spans[3][0], spans[3][1] + 2)]
+    m = evaluate_dsec_flow(_result(tmp_path / "r.h5", shifted, rates), gt)
+    assert m["n_scored"] == 2 and m["missing"] == ["000004.png", "000006.png"]
+
+
+def test_a_flow_region_one_pixel_short_of_any_edge_is_warned_about(tmp_path):
+    """The crop warning is given where the flow_region leaves out even one column or row at any edge."""
+    spans, gts, valids, preds, rates = _case(tmp_path, seed=8)
+    gt = _gt_folder(tmp_path, gts, valids, spans)
+    for box in ([1, 0, W - 1, H], [0, 1, W, H - 1], [0, 0, W - 1, H], [0, 0, W, H - 1]):
+        pred = _result(tmp_path / "r.h5", spans, rates, more={"flow_region": box, "flow_outside_region": "zero"})
+        with pytest.warns(UserWarning, match="covers only its flow_region"):
+            evaluate_dsec_flow(pred, gt)
