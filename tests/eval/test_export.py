@@ -318,3 +318,50 @@ def test_a_conversion_killed_midway_leaves_the_earlier_one_whole(sim, tmp_path, 
     else:
         with DsecEvents(out / "events.h5") as ev:
             assert ev.num_events == n
+
+
+def _few_events(tmp_path, t, p, name="two.hdf5"):
+    from cmax.mvsec import write_mvsec_data
+
+    ev = np.stack([np.arange(len(t)) % 5, np.zeros(len(t)), np.asarray(t, np.float64), np.asarray(p, np.float64)],
+                  axis=1)
+    return write_mvsec_data(tmp_path / name, {"left": {"events": ev, "image_raw": None, "image_raw_ts": None,
+                                                      "sensor_size": (4, 6)}})
+
+
+def test_ecd_polarity_column_is_0_or_1(tmp_path):
+    """MVSEC's polarities are -1 / +1; events.txt's fourth column is the Event Camera Dataset's 0 / 1 (read back by
+    any reader of that layout, not only one that takes p > 0 for positive)."""
+    data = _few_events(tmp_path, [0.1, 0.2, 0.3, 0.4], [-1, 1, 1, -1])
+    export.export_ecd(data, tmp_path / "ecd")
+    rows = np.loadtxt(tmp_path / "ecd" / "events.txt")
+    assert rows[:, 3].tolist() == [0.0, 1.0, 1.0, 0.0]
+
+
+def test_dsec_time_span_of_exactly_2_to_the_32_microseconds_is_refused(tmp_path):
+    """events/t is uint32 microseconds after t_offset: a span of 2**32 - 1 us is the most it holds (written), one of
+    2**32 us would wrap the last event's time to 0 (refused)."""
+    ok = _few_events(tmp_path, [0.0, (2**32 - 1) * 1e-6], [1, -1], "ok.hdf5")
+    export.export_dsec(ok, tmp_path / "ok.h5")
+    with h5py.File(tmp_path / "ok.h5", "r") as f:
+        assert f["events/t"][:].tolist() == [0, 2**32 - 1]
+    bad = _few_events(tmp_path, [0.0, 2**32 * 1e-6], [1, -1], "bad.hdf5")
+    with pytest.raises(export.ExportError, match="beyond the uint32 microseconds"):
+        export.export_dsec(bad, tmp_path / "bad.h5")
+
+
+def test_dsec_flow_gt_valid_where_either_component_is_nonzero(tmp_path):
+    """MVSEC's flow_dist marks "no GT" by a zero flow: a pixel moving along one axis only (u = 0 or v = 0) has GT."""
+    from eval.dsec_flow import read_flow_png
+    from eval.mvsec_gt import write_mvsec_gt
+
+    flow = np.zeros((2, 2, 3, 4))
+    flow[0, 0, 0, 1], flow[0, 1, 1, 2], flow[0, :, 2, 3] = 1.5, -2.0, (0.25, 0.5)
+    gt = write_mvsec_gt(tmp_path / "gt.hdf5", depth_image_rect=np.ones((1, 3, 4)), depth_image_rect_ts=[0.0],
+                        pose=np.eye(4)[None], pose_ts=[0.0], flow_dist=flow, flow_dist_ts=[1.0, 1.05])
+    files = export.export_dsec_flow_gt(gt, tmp_path / "flow", (3, 4))
+    got, valid = read_flow_png(files[0])
+    want = np.zeros((3, 4), dtype=bool)
+    want[0, 1] = want[1, 2] = want[2, 3] = True
+    np.testing.assert_array_equal(valid, want)
+    np.testing.assert_array_equal(got, flow[0])
