@@ -203,3 +203,57 @@ def test_each_condition_of_a_refusal_is_needed(tmp_path):
     with MvsecData(path, "left") as lf, MvsecData(path, "right") as rf, \
             pytest.raises(MvsecFormatError, match=r"offset of \+(69|7[01]) ms"):
         check_stereo_sync(lf, rf)
+
+
+def _estimate(offset_s, correlations, seconds=100.0):
+    """A StereoOffset on the lags estimate_stereo_offset compares (+-150 ms in 1 ms bins), ``correlations`` a
+    {lag in ms: correlation} (0 elsewhere), its offset the given one."""
+    from cmax.stereo_sync import StereoOffset
+
+    lags = (np.arange(301) - 150) * BIN_S
+    corr = np.zeros(301)
+    for ms, c in correlations.items():
+        corr[150 + ms] = c
+    return StereoOffset(offset_s, float(corr[150 + round(offset_s / BIN_S)]), lags, corr, seconds, 3)
+
+
+def test_best_within_takes_the_lag_at_the_tolerance_though_its_float_is_above_it():
+    """The lag of 36 bins is 0.036000000000000004 s, above the float 0.036: a tolerance of 36 ms still takes it
+    (half a bin of slack), 35 ms does not."""
+    est = _estimate(0.036, {36: 0.9, -36: 0.5})
+    assert est.lags_s[150 + 36] > 0.036  # (the case this is about)
+    assert est.best_within(0.036) == 0.9
+    assert est.best_within(0.035) == 0.0
+    assert _estimate(0.0, {}).best_within(-1.0) == -np.inf
+
+
+def test_a_refusal_at_exactly_the_margin_and_a_note_at_exactly_the_required_correlation(tmp_path, monkeypatch):
+    """``check_stereo_sync`` refuses where the correlation is MARGIN (or more) above the best within the tolerance,
+    and ``sync_note`` calls a correlation of exactly the required one conclusive (both "at least")."""
+    import cmax.stereo_sync as sync
+
+    counts = np.random.default_rng(0).poisson(_rate_profile(1, 3.0))
+    path = _pair(tmp_path, "any", _events(counts, 2), _events(counts, 2))
+    top, near = 0.3000069000690007, 0.2000069000690007
+    assert top - near == sync.MARGIN  # (exact in floats: the boundary itself)
+    est = _estimate(0.1, {100: top, 0: near})
+    assert est.required_correlation == sync.MIN_CORRELATION < top
+    monkeypatch.setattr(sync, "estimate_stereo_offset", lambda left, right, max_lag_s: est)
+    with MvsecData(path, "left") as lf, MvsecData(path, "right") as rf, \
+            pytest.raises(MvsecFormatError, match=r"offset of \+100 ms"):
+        sync.check_stereo_sync(lf, rf)
+    at = _estimate(0.0, {0: sync.MIN_CORRELATION})
+    assert at.correlation == at.required_correlation
+    assert sync_note(at).startswith("the cameras' event rates agree within 40 ms")
+
+
+def test_too_few_events_on_the_left_alone_is_no_estimate(tmp_path):
+    """Either camera under MIN_EVENTS (here the left one, the right one has plenty), or with no event at all: None."""
+    counts = np.random.default_rng(0).poisson(_rate_profile(1, 3.0))
+    full = _events(counts, 2)
+    sparse = full[::100]
+    assert sparse.shape[0] < 2000 < full.shape[0]
+    for name, left in (("sparse", sparse), ("empty", full[:0])):
+        path = _pair(tmp_path, name, left, full)
+        with MvsecData(path, "left") as lf, MvsecData(path, "right") as rf:
+            assert estimate_stereo_offset(lf, rf) is None, name
