@@ -316,3 +316,101 @@ def test_an_event_file_with_listed_windows_predicts_as_the_mvsec_file(setup, tmp
         rc = main(["predict", "--checkpoint", str(ckpt_path), "--data", *argv, "--out", str(tmp_path / "x.h5"),
                    "--no-progress"])
         assert rc == 2 and message in capsys.readouterr().err, argv
+
+
+class _Events:
+    """Events of given arrays (``t``, ``x``, ``y``, ``p``); ``keep(mask)``: those where ``mask`` holds."""
+
+    def __init__(self, t, x, y, p):
+        self.t, self.x, self.y, self.p = t, x, y, p
+
+    def __len__(self):
+        return len(self.t)
+
+    def keep(self, mask):
+        return _Events(self.t[mask], self.x[mask], self.y[mask], self.p[mask])
+
+
+class _Source:
+    """An event source of given arrays (``num_events``, ``events(i0, i1)``, ``sensor_size``), no search of its own."""
+
+    def __init__(self, t, x=None, y=None, p=None, sensor_size=(4, 6)):
+        n = len(t)
+        zeros, ones = np.zeros(n, np.float32), np.ones(n, np.float32)
+        self._ev = _Events(np.asarray(t, np.float64), zeros if x is None else np.asarray(x, np.float32),
+                           zeros if y is None else np.asarray(y, np.float32),
+                           ones if p is None else np.asarray(p, np.float32))
+        self.num_events, self.sensor_size = n, sensor_size
+
+    def events(self, i0, i1):
+        return self._ev.keep(slice(i0, i1))
+
+
+def test_input_range_centres_count_events_on_the_centre_and_stays_inside_the_file():
+    """The ``count`` events are ``[centre - count // 2, centre + count - count // 2)``, shifted to stay in ``[0, n)``;
+    all of them where the file holds ``count`` or fewer."""
+    from learned.predict import _input_range
+
+    assert _input_range(10, 5, 4) == (3, 7)
+    assert _input_range(10, 5, 3) == (4, 7)
+    assert _input_range(10, 1, 4) == (0, 4)
+    assert _input_range(10, 9, 4) == (6, 10)
+    assert _input_range(10, 5, 10) == (0, 10) and _input_range(3, 1, 10) == (0, 3)
+
+
+def test_a_window_with_one_input_event_is_too_few_events():
+    """Under 2 events in the input (the file holding one; a rectification keeping one of several): too_few_events
+    with no events, not a zero_duration of the one event."""
+    from learned.predict import network_input, window_input
+
+    assert window_input(_Source([0.5]), 0.0, 1.0, 4, centre=0)[:2] == ("too_few_events", None)
+    status, ev, extras = window_input(_Source([0.5, 0.5]), 0.0, 1.0, 4, centre=0)
+    assert status == "zero_duration" and len(ev) == 2
+    src = _Source([0.1, 0.2, 0.3, 0.4])
+    status, ev, extras = network_input(src, 0.0, 1.0, 4, centre=2, transform=lambda e: e.keep(e.t < 0.15))
+    assert (status, ev, extras["input_num_events"]) == ("too_few_events", None, 1)
+    assert math.isnan(extras["input_t0_s"])
+    status, ev, extras = network_input(src, 0.0, 1.0, 4, centre=2, transform=lambda e: e.keep(e.t < 0.25))
+    assert status == "ok" and (extras["input_t0_s"], extras["input_t1_s"], extras["input_num_events"]) == (0.1, 0.2, 2)
+
+
+def test_flow_records_drop_input_events_off_the_crop_and_convert_to_px_per_s():
+    """The network sees the events inside its crop only (a rectified event at x0 + cw - 0.5 is beyond its last
+    column, though half of it would land there), and its px per bin are (B - 1) / (t_N - t_0) px/s, placed at the
+    crop's corner."""
+    from learned.predict import _flow_records, _Region
+
+    seen = []
+
+    def model(vol):
+        seen.append(vol)
+        return [torch.ones((1, 2) + vol.shape[2:], dtype=torch.float32)]
+
+    r = _Region(4, 6, 2, 1, 2, 3, 2, 3)  # (sensor 4 x 6, the 2 x 3 crop at x0 = 2, y0 = 1)
+    src = _Source([1.0, 1.1, 1.2, 1.5], x=[2.0, 3.0, 4.5, 4.0], y=[1.0, 2.0, 1.0, 2.0])
+    window = type("W", (), {"t0_s": 0.9, "t1_s": 1.6, "e0": 0, "e1": 4})  # (the input spans 1.0 to 1.5 s)
+    rec = _flow_records(model, src, 4, r, 3, "cpu", centres=[2])(0, window)
+    vol = seen[0][0]
+    assert vol.shape == (3, 2, 3)
+    assert float(vol[:, :, 2].abs().sum()) == 1.0  # (the event at x = 4 only, x = 4.5 dropped)
+    assert float(vol.abs().sum()) == 3.0
+    want = np.zeros((2, 4, 6))
+    want[:, 1:3, 2:5] = 2 / 0.5
+    np.testing.assert_allclose(rec.flow_px_per_s, want, rtol=1e-6)
+
+
+def test_event_file_windows_centre_on_the_first_event_at_or_after_their_mid_time(monkeypatch):
+    """``predict_events`` on a source that cannot search its times: each window's centre is the first event at or
+    after its mid time (``MvsecData.search_time``'s), also where an event lies exactly at the mid time."""
+    import learned.predict as lp
+
+    got = {}
+    monkeypatch.setattr(lp, "read_checkpoint", lambda path: ({"config": {"num_events": 2, "crop": [2, 2]},
+                                                               "arch": {"num_bins": 3}, "step": 1}, "0" * 64))
+    monkeypatch.setattr(lp, "model_from_checkpoint", lambda ckpt, path: torch.nn.Identity())
+    monkeypatch.setattr(lp, "_flow_records", lambda *a: got.setdefault("centres", a[6]))
+    monkeypatch.setattr(lp, "write_network_result", lambda *a: None)
+    src = _Source([0.0, 0.25, 0.5, 0.75, 1.0])
+    lp.predict_events("c.pt", src, [(0.0, 1.0, 0, 5), (0.4, 0.7, 2, 3), (0.7, 1.0, 3, 5)], "o.h5",
+                      source_attrs={}, progress=False)
+    assert got["centres"] == [2, 3, 4]
