@@ -6,6 +6,7 @@ import csv
 import dataclasses
 import math
 import os
+import random
 import re
 import shutil
 import signal
@@ -1435,3 +1436,64 @@ def test_a_workers_death_seen_first_on_its_connection_is_named_and_its_pids_unwa
     monkeypatch.setattr(signal_handling, "_error_if_any_worker_fails", lambda: None)
     assert train_mod._dead_worker_error(loaded) is None and loaded.shut == 1  # (a reset of another cause: raised)
     train_mod._stop_workers(None)  # (no loader yet, or workers = 0: nothing to stop)
+
+
+def _toy_run(tmp_path, validate=None, **changes):
+    """``run_training`` of a one-weight model on :class:`_PidSamples` (10 samples, 5 batches of 2 an epoch), in the
+    main process; returns (summary, metrics rows without the seconds)."""
+    model = torch.nn.Linear(1, 1)
+
+    def step_terms(batch):
+        return {"loss": ((model.weight - 3.0) ** 2).sum() + 0.0 * len(batch)}
+
+    cfg = dataclasses.replace(CFG, **changes)
+    summary = train_mod.run_training(cfg, tmp_path, None, model, _PidSamples(10), list, step_terms, "toy", {},
+                                     validate=validate, progress=False)
+    return summary, _rows(tmp_path / "metrics.csv")
+
+
+def test_the_learning_rate_falls_every_lr_decay_epochs_epochs(tmp_path):
+    """lr * lr_decay ** (epoch // lr_decay_epochs): with lr_decay_epochs = 2, epochs 0 and 1 at lr, 2 and 3 at half
+    of it, 4 at a quarter (CFG's lr_decay_epochs = 1 cannot tell epoch // 1 from epoch)."""
+    _, rows = _toy_run(tmp_path, steps=21, checkpoint_every=21, lr_decay_epochs=2)
+    lrs = [float(r[2]) for r in rows[1:]]
+    assert [int(r[1]) for r in rows[1:]] == [0] * 5 + [1] * 5 + [2] * 5 + [3] * 5 + [4]
+    assert lrs == [1e-3] * 10 + [5e-4] * 10 + [2.5e-4]
+
+
+def test_a_checkpoint_at_an_epochs_end_holds_the_next_epochs_state(tmp_path):
+    """A run that ends with an epoch's last batch saves (epoch + 1, position 0) and the scheduler stepped to it
+    (the module's exact resume: 'the next epoch's state is what is saved'), not the old epoch at its end."""
+    _toy_run(tmp_path, steps=5, checkpoint_every=5)
+    ckpt = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
+    assert (ckpt["step"], ckpt["epoch"], ckpt["position"]) == (5, 1, 0)
+    assert ckpt["scheduler"]["last_epoch"] == 1
+    assert ckpt["optimizer"]["param_groups"][0]["lr"] == 5e-4
+
+
+def test_validation_after_every_checkpoint_and_once_at_the_end(tmp_path):
+    """``validate(step)`` runs after each periodic checkpoint (steps 3, 6) and after the final one (step 7); a
+    final checkpoint right after a periodic one (steps = 6) is not validated twice."""
+    for steps, want in ((7, [3, 6, 7]), (6, [3, 6])):
+        seen = []
+        run = tmp_path / f"run{steps}"
+        summary, _ = _toy_run(run, validate=lambda step, s=seen: (s.append(step), {"step": step, "aee": 0.5,
+                                                                                  "n_windows": 1})[1],
+                              steps=steps, checkpoint_every=3)
+        assert seen == want and [v["step"] for v in summary["validation"]] == want
+        with open(run / "validation.csv", newline="") as fh:
+            assert [int(r[0]) for r in list(csv.reader(fh))[1:]] == want
+
+
+def test_a_fresh_run_seeds_the_global_generators_whatever_ran_before(tmp_path):
+    """A fresh run seeds Python's, numpy's and torch's global generators from ``seed``: its checkpoint (the RNG
+    states it stores for an exact resume included) does not depend on what drew from them before it."""
+    _toy_run(tmp_path / "a", steps=2, checkpoint_every=2)
+    random.random(), np.random.random(), torch.rand(1)  # (a draw from each, as other code in the process may make)
+    _toy_run(tmp_path / "b", steps=2, checkpoint_every=2)
+    a, b = (torch.load(tmp_path / r / "checkpoint.pt", weights_only=False)["rng"] for r in "ab")
+    assert a["python"] == b["python"] == random.Random(CFG.seed).getstate()
+    assert all(np.array_equal(x, y) for x, y in zip(a["numpy"], b["numpy"], strict=True))
+    assert np.array_equal(a["numpy"][1], np.random.RandomState(CFG.seed).get_state()[1])
+    assert torch.equal(a["torch"], b["torch"])
+    assert torch.equal(a["torch"], torch.Generator().manual_seed(CFG.seed).get_state())
