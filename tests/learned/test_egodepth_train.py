@@ -341,3 +341,16 @@ def test_kept_checkpoint_matches_its_recipe():
     model = egodepth_model_from_checkpoint(ckpt)
     out = model(torch.zeros(1, recipe.num_bins, 64, 64))
     assert out["pose"].shape == (1, 6) and out["disparity"][-1].shape == (1, 1, 64, 64)
+
+
+def test_the_teacher_weight_goes_on_from_the_resumed_step(seq, cfg, tmp_path):
+    """The teacher's weight is that of the optimiser step a batch is for: a run resumed at step 1 goes on with 1.0
+    and 0.0 (teacher_steps = 2), not from 2.0 again, so the resumed run's log is the uninterrupted one's."""
+    teacher, _, _ = depth_teacher_file(seq, tmp_path, BASE["num_events"])
+    c = dataclasses.replace(cfg, steps=3, teacher_files=(str(teacher),), teacher_weight=2.0, teacher_steps=2)
+    train_egodepth(dataclasses.replace(c, steps=1), seq["data"], tmp_path / "run", progress=False)
+    train_egodepth(c, seq["data"], tmp_path / "run", resume=True, progress=False)
+    rows = _rows(tmp_path / "run" / "metrics.csv")
+    col = {name: i for i, name in enumerate(rows[0])}
+    assert [int(r[0]) for r in rows[1:]] == [1, 2, 3]
+    assert [float(r[col["teacher_weight"]]) for r in rows[1:]] == [2.0, 1.0, 0.0]
