@@ -301,3 +301,26 @@ def test_a_hand_edited_arch_number_is_named_not_read_with_float(trained, tmp_pat
                  "1", "--out", str(tmp_path / "p.h5"), "--no-progress"]) == 2
     assert re.search(r"edited.pt: checkpoint's arch 'translation_scale' = inf", capsys.readouterr().err)
     assert not (tmp_path / "p.h5").exists()
+
+
+def test_a_hand_edited_sensor_size_of_zero_or_a_calib_that_is_no_path_is_named(trained, tmp_path):
+    """The training camera's sensor_size holds two integers >= 1 (a 0 x W sensor passed), and its calib, where
+    present, is a path (the number 5 passed)."""
+    import torch
+
+    from learned.train import CheckpointError
+    from learned.train_egodepth import load_egodepth_checkpoint
+
+    _, ckpt_path = trained
+    ckpt = torch.load(ckpt_path, weights_only=False)
+    cams = ckpt["cameras"]
+    path = tmp_path / "edited.pt"
+    for edited, why in (
+            ({**cams, "left": {**cams["left"], "sensor_size": [0, 346]}},
+             r"cameras left 'sensor_size' = \[0, 346\]: must be \[H, W\], two positive integers"),
+            ({**cams, "calib": 5}, r"cameras 'calib' = 5: must be a path \(text\)")):
+        torch.save({**ckpt, "cameras": edited}, path)
+        with pytest.raises(CheckpointError, match=rf"edited.pt: checkpoint's {why} \(a hand-edited or damaged"):
+            load_egodepth_checkpoint(path)
+    torch.save({**ckpt, "cameras": {**cams, "left": {**cams["left"], "sensor_size": [1, 1]}}}, path)
+    assert load_egodepth_checkpoint(path)["cameras"]["left"]["sensor_size"] == [1, 1]

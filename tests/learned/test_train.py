@@ -1497,3 +1497,17 @@ def test_a_fresh_run_seeds_the_global_generators_whatever_ran_before(tmp_path):
     assert np.array_equal(a["numpy"][1], np.random.RandomState(CFG.seed).get_state()[1])
     assert torch.equal(a["torch"], b["torch"])
     assert torch.equal(a["torch"], torch.Generator().manual_seed(CFG.seed).get_state())
+
+
+def test_a_hand_edited_num_events_under_2_is_named(straight, tmp_path):
+    """A training sample holds at least 2 events (a window's span): a checkpoint's config num_events of 1 is
+    refused as it loads, 2 is taken."""
+    _, run = straight
+    ckpt = load_checkpoint(run / "checkpoint.pt")
+    path = tmp_path / "edited.pt"
+    torch.save({**ckpt, "config": {**ckpt["config"], "num_events": 1}}, path)
+    with pytest.raises(CheckpointError, match=r"edited.pt: checkpoint's config 'num_events' = 1: must be an "
+                                              r"integer >= 2"):
+        load_checkpoint(path)
+    torch.save({**ckpt, "config": {**ckpt["config"], "num_events": 2}}, path)
+    assert load_checkpoint(path)["config"]["num_events"] == 2
