@@ -1320,13 +1320,18 @@ def _run_training(config, run_dir: Path, ckpt: dict | None, model: torch.nn.Modu
                 scheduler.step()
                 dataset.set_epoch(epoch)
             if interrupt["asked"]:
+                # (the workers first: a job-wide SIGTERM ends them too, and torch's SIGCHLD handler raised their
+                # death inside the checkpoint's write, which torch's zip writer then failed on; off its watch, the
+                # finished step's checkpoint is written whole)
+                _stop_workers(loaded)
                 _save_checkpoint(ckpt_path, state())
                 raise KeyboardInterrupt
             if step % config.checkpoint_every == 0:
                 checkpoint()
         checkpoint()
-    except RuntimeError as exc:
-        if type(exc) is not RuntimeError or not str(exc).startswith(_WORKER_DIED):
+    except RuntimeError as raised:
+        exc = _worker_death(raised)
+        if exc is None:
             raise
         _stop_workers(loaded)  # (first: torch's SIGCHLD handler raises again while their pids are registered)
         if interrupt["asked"] and interrupts.last_signal() == signal.SIGTERM:
@@ -1365,6 +1370,19 @@ def _stop_workers(loaded) -> None:
     if shutdown is not None:
         with contextlib.suppress(Exception):
             shutdown()
+
+
+def _worker_death(exc: BaseException) -> RuntimeError | None:
+    """torch's RuntimeError for a DataLoader worker that died, where ``exc`` is it or was raised while it was
+    handled (its ``__context__`` chain): its SIGCHLD handler raises it wherever the loop is, and where that was
+    inside torch.save, the zip writer's own RuntimeError ("unexpected pos ...") replaced it; else None."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        if type(exc) is RuntimeError and str(exc).startswith(_WORKER_DIED):
+            return exc
+        exc = exc.__context__
+    return None
 
 
 def _dead_worker_error(loaded) -> RuntimeError | None:

@@ -423,6 +423,48 @@ def test_a_job_wide_sigterm_that_ends_the_workers_is_the_trainers_stop(straight,
     assert load_checkpoint(tmp_path / "checkpoint.pt")["step"] >= 3
 
 
+def test_a_workers_death_raised_inside_the_checkpoints_write_is_still_seen_as_such(straight, sim_file, tmp_path,
+                                                                                   monkeypatch):
+    """torch's SIGCHLD handler raises a worker's death wherever the loop is: inside torch.save, the zip writer's
+    own RuntimeError ("unexpected pos ...") replaced it, and a job-wide SIGTERM's stop went out as that raw error
+    (a flaky CI failure of the test above). It is found in the raised error's context (here the stop's write is
+    made to fail so, without workers): the stop is the SIGTERM's, the last good checkpoint kept. (The trainer now
+    also shuts its workers down before that write, which the test above runs through.)"""
+    from cmax import interrupts
+
+    real_get, real_save = train_mod._AtEpoch.__getitem__, train_mod._save_checkpoint
+    sent, saved = [], []
+
+    def sigterm_in_epoch_1(self, key):  # (once: a second SIGTERM stops at once, without the checkpoint)
+        if key[0] == 1 and not sent:
+            sent.append(key)
+            os.kill(os.getpid(), signal.SIGTERM)
+        return real_get(self, key)
+
+    def save(path, state):  # (the stop's checkpoint, once the SIGTERM is noted: the worker's death raised in it)
+        if interrupts.last_signal() != signal.SIGTERM:
+            return real_save(path, state)
+        saved.append(state["step"])
+        try:
+            raise RuntimeError("DataLoader worker (pid 12345) is killed by signal: Terminated. ")
+        except RuntimeError:
+            raise RuntimeError("[enforce fail at inline_container.cc:672] . unexpected pos 117952 vs 117904") from None
+
+    monkeypatch.setattr(train_mod._AtEpoch, "__getitem__", sigterm_in_epoch_1)
+    monkeypatch.setattr(train_mod, "_save_checkpoint", save)
+    with interrupts.recording(), pytest.raises(KeyboardInterrupt):
+        train(CFG, sim_file, tmp_path, progress=False)
+    assert interrupts.last_signal() == signal.SIGTERM
+    assert len(saved) == 1  # (the stop's checkpoint was tried, and failed)
+    kept = load_checkpoint(tmp_path / "checkpoint.pt")["step"]
+    assert kept == 3 < saved[0]  # (the last good one, the periodic checkpoint of step 3)
+    # an error of its own in the write is not taken for a worker's death
+    monkeypatch.setattr(train_mod, "_save_checkpoint",
+                        lambda path, state: (_ for _ in ()).throw(RuntimeError("disk says no")))
+    with pytest.raises(RuntimeError, match="^disk says no$"):
+        train(CFG, sim_file, tmp_path / "other", progress=False)
+
+
 _HOLD_LOCK = """
 import fcntl, os, sys, time
 fd = os.open(sys.argv[1], os.O_RDWR | os.O_CREAT)
