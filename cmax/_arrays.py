@@ -1,11 +1,11 @@
 """Array checks the image and point inputs of several modules share (as :func:`cmax.events._number` for one
-number); ``eval`` uses the same one (:mod:`eval._checks`)."""
+number), and the check of a bool switch; ``eval`` uses the same ones (:mod:`eval._checks`)."""
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["real_array", "real_f64"]
+__all__ = ["flag", "real_array", "real_f64"]
 
 # what each refused dtype kind would have become, for the message
 _WHY = {
@@ -39,3 +39,11 @@ def real_array(name: str, a, error: type[Exception] = ValueError, *, allow_bool:
 def real_f64(a, name: str) -> np.ndarray:
     """:func:`real_array` as float64, the TypeError of cmax's image and point inputs."""
     return real_array(name, a, TypeError)
+
+
+def flag(name: str, value, error: type[Exception] = TypeError) -> bool:
+    """``value`` as a Python bool; ``error`` naming ``name`` unless it is True or False (a numpy bool too):
+    ``if value:`` took any truthy value as True, the string "no" or "False" among them."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise error(f"{name} must be True or False, got {value!r} ({type(value).__name__})")
+    return bool(value)

@@ -115,6 +115,7 @@ import numpy as np
 from scipy.ndimage import gaussian_filter
 from scipy.optimize import minimize
 
+from ._arrays import flag
 from .camera import CameraError, PinholeCamera
 from .egomotion import EgomotionConfig, EgomotionResult, EgomotionSolver
 from .events import Events, EventsError, _time_bound, check_events, check_window, without_hot_pixels
@@ -167,13 +168,6 @@ def _whole(name: str, value) -> int:
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral) or not low <= value <= high:
         raise ValueError(f"{name} must be a whole number in [{low}, {high}] ({why}), got {value!r}")
     return int(value)
-
-
-def _flag(name: str, value) -> bool:
-    """``value`` of the switch ``name``: True or False (``bool()`` took the string "False" as True)."""
-    if not isinstance(value, (bool, np.bool_)):
-        raise ValueError(f"{name} must be True or False, got {value!r}")
-    return bool(value)
 
 
 def _real(name: str, value) -> float:
@@ -356,7 +350,7 @@ class StereoEgomotionSolver:
         self.depth_fill = depth_fill
         self.min_matched_fraction = float(min_matched_fraction)
         self.min_median_ncc = float(min_median_ncc)
-        self.refine_motion = _flag("refine_motion", refine_motion)
+        self.refine_motion = flag("refine_motion", refine_motion, ValueError)
         self.refine_max_events = _whole("refine_max_events", refine_max_events)
         self.refine_max_iter = _whole("refine_max_iter", refine_max_iter)
         if not refine_max_loss_increase >= 0:
@@ -380,7 +374,7 @@ class StereoEgomotionSolver:
             raise ValueError(f"refine_right_weight must be a finite number >= 0 (0: the left window only), got "
                              f"{refine_right_weight}")
         self.refine_right_weight = float(refine_right_weight)
-        self.static_depth = _flag("static_depth", static_depth)
+        self.static_depth = flag("static_depth", static_depth, ValueError)
         if refine_depth_sampling not in DEPTH_SAMPLINGS:
             raise ValueError(f"unknown refine_depth_sampling {refine_depth_sampling!r}; use one of {DEPTH_SAMPLINGS}")
         self.refine_depth_sampling = refine_depth_sampling

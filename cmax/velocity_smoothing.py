@@ -44,6 +44,7 @@ import numpy as np
 from tqdm import tqdm
 
 from . import interrupts
+from ._arrays import flag
 from .driver import POST_PROCESSING_KEY
 from .events import _number
 from .result_file import read_result, update_result
@@ -86,8 +87,7 @@ def smooth_velocities(t_s, velocity, ok, sigma_s: float, *, unit: bool = False) 
     if not (np.isfinite(sigma) and sigma > 0):
         raise ValueError(f"sigma_s must be a positive number of seconds, got {sigma_s}")
     sigma_s = sigma
-    if not isinstance(unit, (bool, np.bool_)):  # (the text "False" renormalised metric velocities to unit length)
-        raise ValueError(f"unit must be True or False, got {unit!r}")
+    flag("unit", unit, ValueError)  # (the text "False" renormalised metric velocities to unit length)
     use = ok & np.all(np.isfinite(v), axis=1) & np.isfinite(t)
     out = v.copy()
     idx = np.flatnonzero(use)
