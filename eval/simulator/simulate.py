@@ -45,6 +45,8 @@ from pathlib import Path
 
 import numpy as np
 
+from eval._checks import flag
+
 from .camera import (
     MVSEC_BASELINE_M,
     MVSEC_HEIGHT,
@@ -243,8 +245,7 @@ class SimConfig:
                                                                                       np.floating))):
                 raise ValueError(f"SimConfig.{name} must be a number, got {v!r}")
         for name in ("right_frames", "flow_frame0_quirk", "progress"):
-            if not isinstance(getattr(self, name), (bool, np.bool_)):
-                raise ValueError(f"SimConfig.{name} must be True or False, got {getattr(self, name)!r}")
+            flag(f"SimConfig.{name}", getattr(self, name), ValueError)
         for name in nonneg:
             v = getattr(self, name)
             if isinstance(v, bool) or not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
